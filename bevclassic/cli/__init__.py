@@ -1,0 +1,71 @@
+"""The ``bevclassic`` command line: one module per subcommand, imported on use.
+
+Each subcommand module defines ``add_arguments(parser)`` and ``run(args) -> int``.
+The library never prints; this package does, to stdout for results and stderr
+for errors. Exit codes: 0 ok, 1 failed (bad data, failed checks), 2 usage error.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+from .. import __version__
+from ..errors import BevError
+
+# name -> (module, one-line help). Modules that are not present are not listed.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("bevclassic.cli.demo", "run the whole pipeline on an embedded synthetic town (no download)"),
+    "synth": ("bevclassic.cli.synth", "write a synthetic-town dataset (format v1)"),
+    "validate": ("bevclassic.cli.validate", "check a dataset against format v1 and summarise it"),
+    "eval": ("bevclassic.cli.eval", "localize every sample of a dataset and score it"),
+    "eval-compare": ("bevclassic.cli.eval_compare", "one table comparing several eval runs"),
+    "localize": ("bevclassic.cli.localize", "field-debugging bundle for one sample"),
+    "presets": ("bevclassic.cli.presets", "list the localizer presets"),
+    "plugins": ("bevclassic.cli.plugins", "list segmenters, retrievers and aligners with their options"),
+    "map": ("bevclassic.cli.map", "render vector maps (nuScenes, GeoJSON, AV2, Lanelet2) to base maps"),
+    "dataset": ("bevclassic.cli.dataset", "build datasets from nuScenes, Argoverse 2 or a vector map"),
+    "bev": ("bevclassic.cli.bev", "build a BEV raster from a sample's sensors or a point cloud"),
+    "train-retriever": ("bevclassic.cli.train_retriever", "train the learned cross-attention retriever"),
+}
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    return {k: v for k, v in SUBCOMMANDS.items() if importlib.util.find_spec(v[0]) is not None}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="bevclassic",
+        description="Classical BEV map matching: re-localize a vehicle on a known map without GNSS.")
+    p.add_argument("--version", action="version", version=f"bevclassic {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (mod, helptext) in _available().items():
+        sp = sub.add_parser(name, help=helptext, description=helptext)
+        sp.set_defaults(_module=mod)
+        # argument definitions live in the module; import it only to build this parser
+        importlib.import_module(mod).add_arguments(sp)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help(sys.stderr)
+        return 2
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except BevError as e:
+        print(f"bevclassic {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"bevclassic {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

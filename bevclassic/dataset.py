@@ -1,0 +1,640 @@
+"""Dataset format version 1: reader, writer, validator, and predictions I/O.
+
+The format (``docs/dataset-format.md`` of the project, restated in README.md)::
+
+    <dataset>/dataset.json      header: format, version, classes, grid_cells
+    <dataset>/samples.jsonl     one sample per line
+    <dataset>/maps/<name>.png   base map bitmask + maps/<name>.json georeference
+    <dataset>/queries/<id>.png  optional BEV query bitmasks
+    <dataset>/sensors/...       optional raw sensor files
+
+Every error names the file, the 1-based line and the key. Unknown keys are kept
+(``Sample.extra``) and otherwise ignored, for forward compatibility.
+
+Toolkit extension (ignored by other readers, as the format allows): a sample may
+carry ``query_valid``, a single-channel PNG whose non-zero pixels mark where the
+query was observed; without it every query pixel counts as observed.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from .errors import DatasetError, InputError
+from .geometry import EgoFrame, MapFrame, Pose2D
+from .grid import SearchGrid
+from .raster import CLASSES, BEVRaster, MapRaster, read_bitmask_png, write_bitmask_png
+
+__all__ = [
+    "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
+    "DatasetWriter", "Prediction", "read_predictions", "PredictionWriter", "validate_dataset",
+    "read_jsonl",
+]
+
+FORMAT_NAME = "bevclassic-dataset"
+FORMAT_VERSION = 1
+LIDAR_FORMATS = ("nuscenes_bin", "kitti_bin", "npy", "pcd", "ply", "npz", "feather")
+
+
+# --- small parsing helpers -----------------------------------------------------------
+def _num(v, *, file, line, key, positive=False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise DatasetError(f"must be a finite number, got {v!r}", file=file, line=line, key=key)
+    if positive and v <= 0:
+        raise DatasetError(f"must be positive, got {v!r}", file=file, line=line, key=key)
+    return float(v)
+
+
+def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:
+    if not isinstance(v, (list, tuple)) or len(v) != 4:
+        raise DatasetError(f"must be [x_min, y_min, x_max, y_max], got {v!r}", file=file, line=line, key=key)
+    b = tuple(_num(x, file=file, line=line, key=f"{key}[{i}]") for i, x in enumerate(v))
+    if not (b[2] > b[0] and b[3] > b[1]):
+        raise DatasetError(f"needs x_max > x_min and y_max > y_min, got {list(b)}", file=file,
+                           line=line, key=key)
+    return b
+
+
+def _matrix(v, n, *, file, line, key) -> np.ndarray:
+    try:
+        m = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise DatasetError(f"must be a {n}x{n} matrix of numbers", file=file, line=line, key=key) from None
+    if m.shape != (n, n) or not np.all(np.isfinite(m)):
+        raise DatasetError(f"must be a finite {n}x{n} matrix, got shape {m.shape}", file=file,
+                           line=line, key=key)
+    return m
+
+
+def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
+    """Yield (line number, parsed object) for each non-blank line; bad JSON names the line."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError("file not found", file=path)
+    with open(path, encoding="utf-8") as f:
+        for i, text in enumerate(f, 1):
+            if not text.strip():
+                continue
+            try:
+                yield i, json.loads(text)
+            except json.JSONDecodeError as e:
+                raise DatasetError(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
+
+
+# --- data model ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DatasetHeader:
+    classes: tuple[str, ...] = CLASSES
+    grid_cells: int = 10
+    version: int = FORMAT_VERSION
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT_NAME, "version": self.version, "classes": list(self.classes),
+                "grid_cells": self.grid_cells}
+
+
+@dataclass(frozen=True)
+class HistoryFrame:
+    query: str
+    rel_pose: Pose2D
+    query_valid: str | None = None
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One line of samples.jsonl. Paths are relative to the dataset folder."""
+
+    id: str
+    map: str
+    window: tuple[float, float, float, float] | None = None
+    pose: Pose2D | None = None
+    query: str | None = None
+    query_resolution_m: float = 0.5
+    history: tuple[HistoryFrame, ...] = ()
+    context: dict = field(default_factory=dict)
+    sensors: dict | None = None
+    query_valid: str | None = None
+    extra: dict = field(default_factory=dict)
+    line: int | None = None
+
+    @property
+    def night(self) -> bool:
+        return bool(self.context.get("night", False))
+
+    @property
+    def rain(self) -> bool:
+        return bool(self.context.get("rain", False))
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {"id": self.id, "map": self.map}
+        if self.window is not None:
+            d["window"] = list(self.window)
+        if self.pose is not None:
+            d["pose"] = self.pose.to_dict()
+        if self.query is not None:
+            d["query"] = self.query
+            d["query_resolution_m"] = self.query_resolution_m
+        if self.query_valid is not None:
+            d["query_valid"] = self.query_valid
+        if self.history:
+            d["history"] = [dict({"query": h.query, "rel_pose": h.rel_pose.to_dict()},
+                                 **({"query_valid": h.query_valid} if h.query_valid else {}))
+                            for h in self.history]
+        if self.context:
+            d["context"] = dict(self.context)
+        if self.sensors is not None:
+            d["sensors"] = self.sensors
+        for k, v in self.extra.items():
+            d.setdefault(k, v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any, *, file=None, line=None) -> "Sample":
+        where = dict(file=file, line=line)
+        if not isinstance(d, Mapping):
+            raise DatasetError(f"each line must be a JSON object, got {type(d).__name__}", **where)
+        for key in ("id", "map"):
+            if key not in d:
+                raise DatasetError("missing required key", key=key, **where)
+            if not isinstance(d[key], str) or not d[key]:
+                raise DatasetError(f"must be a non-empty string, got {d[key]!r}", key=key, **where)
+        if "query" not in d and "sensors" not in d:
+            raise DatasetError("a sample must carry 'query' or 'sensors' (or both)", key="query", **where)
+        window = _bounds(d["window"], key="window", **where) if d.get("window") is not None else None
+        pose = Pose2D.from_dict(d["pose"], key="pose", **where) if d.get("pose") is not None else None
+        query = d.get("query")
+        if query is not None and (not isinstance(query, str) or not query):
+            raise DatasetError(f"must be a path string, got {query!r}", key="query", **where)
+        res = _num(d.get("query_resolution_m", 0.5), key="query_resolution_m", positive=True, **where)
+        qv = d.get("query_valid")
+        if qv is not None and not isinstance(qv, str):
+            raise DatasetError(f"must be a path string, got {qv!r}", key="query_valid", **where)
+        history = []
+        hist = d.get("history", [])
+        if hist is None:
+            hist = []
+        if not isinstance(hist, list):
+            raise DatasetError("must be a list of {query, rel_pose}", key="history", **where)
+        for j, h in enumerate(hist):
+            k = f"history[{j}]"
+            if not isinstance(h, Mapping):
+                raise DatasetError("must be an object with query and rel_pose", key=k, **where)
+            if not isinstance(h.get("query"), str):
+                raise DatasetError("missing or non-string query", key=f"{k}.query", **where)
+            if "rel_pose" not in h:
+                raise DatasetError("missing required key", key=f"{k}.rel_pose", **where)
+            history.append(HistoryFrame(h["query"], Pose2D.from_dict(h["rel_pose"], key=f"{k}.rel_pose", **where),
+                                        h.get("query_valid")))
+        context = d.get("context", {}) or {}
+        if not isinstance(context, Mapping):
+            raise DatasetError("must be an object", key="context", **where)
+        for ck in ("night", "rain"):
+            if ck in context and not isinstance(context[ck], bool):
+                raise DatasetError(f"must be true or false, got {context[ck]!r}", key=f"context.{ck}", **where)
+        sensors = d.get("sensors")
+        if sensors is not None:
+            _check_sensors(sensors, **where)
+        known = {"id", "map", "window", "pose", "query", "query_resolution_m", "history", "context",
+                 "sensors", "query_valid"}
+        extra = {k: v for k, v in d.items() if k not in known}
+        return cls(d["id"], d["map"], window, pose, query, res, tuple(history), dict(context),
+                   dict(sensors) if sensors is not None else None, qv, extra, line)
+
+
+def _check_sensors(s, *, file, line):
+    if not isinstance(s, Mapping):
+        raise DatasetError("must be an object", file=file, line=line, key="sensors")
+    if "lidar" in s:
+        if not isinstance(s["lidar"], str):
+            raise DatasetError("must be a path string", file=file, line=line, key="sensors.lidar")
+        fmt = s.get("lidar_format")
+        if fmt not in LIDAR_FORMATS:
+            raise DatasetError(f"must be one of {list(LIDAR_FORMATS)}, got {fmt!r}", file=file, line=line,
+                               key="sensors.lidar_format")
+        if "T_ego_lidar" in s:
+            _matrix(s["T_ego_lidar"], 4, file=file, line=line, key="sensors.T_ego_lidar")
+    cams = s.get("cameras", [])
+    if not isinstance(cams, list):
+        raise DatasetError("must be a list", file=file, line=line, key="sensors.cameras")
+    for j, c in enumerate(cams):
+        k = f"sensors.cameras[{j}]"
+        if not isinstance(c, Mapping):
+            raise DatasetError("must be an object", file=file, line=line, key=k)
+        for req in ("name", "image", "K", "T_ego_cam"):
+            if req not in c:
+                raise DatasetError("missing required key", file=file, line=line, key=f"{k}.{req}")
+        _matrix(c["K"], 3, file=file, line=line, key=f"{k}.K")
+        _matrix(c["T_ego_cam"], 4, file=file, line=line, key=f"{k}.T_ego_cam")
+
+
+# --- reader ----------------------------------------------------------------------------
+class Dataset:
+    """A dataset in format v1, opened lazily: rasters load on demand.
+
+    Parameters
+    ----------
+    root : path to the dataset folder.
+
+    Notes
+    -----
+    Opening parses dataset.json and every samples.jsonl line (cheap); maps and queries
+    load on demand. Only the most recently used map is kept in memory, so a run over
+    thousands of samples sharing one city map holds one map per process.
+    """
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError("dataset folder not found", file=self.root)
+        self.header = self._read_header()
+        self.samples: list[Sample] = []
+        seen: dict[str, int] = {}
+        path = self.root / "samples.jsonl"
+        for line, obj in read_jsonl(path):
+            s = Sample.from_dict(obj, file=path, line=line)
+            if s.id in seen:
+                raise DatasetError(f"duplicate id {s.id!r} (first on line {seen[s.id]})", file=path,
+                                   line=line, key="id")
+            seen[s.id] = line
+            self.samples.append(s)
+        self._by_id = {s.id: s for s in self.samples}
+        self._map_cache: tuple[str, MapRaster] | None = None
+        self._frames: dict[str, MapFrame] = {}
+
+    def _read_header(self) -> DatasetHeader:
+        path = self.root / "dataset.json"
+        if not path.is_file():
+            raise DatasetError("file not found (every dataset needs a header)", file=path)
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"malformed JSON ({e.msg})", file=path, line=e.lineno) from None
+        if not isinstance(d, Mapping):
+            raise DatasetError("must be a JSON object", file=path)
+        if d.get("format") != FORMAT_NAME:
+            raise DatasetError(f"must be {FORMAT_NAME!r}, got {d.get('format')!r}", file=path, key="format")
+        if d.get("version") != FORMAT_VERSION:
+            raise DatasetError(f"unsupported format version {d.get('version')!r} (this reader knows "
+                               f"version {FORMAT_VERSION})", file=path, key="version")
+        classes = d.get("classes")
+        if (not isinstance(classes, list) or not classes or len(classes) > 8
+                or not all(isinstance(c, str) and c for c in classes) or len(set(classes)) != len(classes)):
+            raise DatasetError(f"must be a list of 1-8 distinct class names, got {classes!r}", file=path,
+                               key="classes")
+        cells = d.get("grid_cells", 10)
+        if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
+            raise DatasetError(f"must be a positive integer, got {cells!r}", file=path, key="grid_cells")
+        return DatasetHeader(tuple(classes), cells, FORMAT_VERSION)
+
+    # -- access ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __iter__(self) -> Iterator[Sample]:
+        return iter(self.samples)
+
+    def __getitem__(self, sample_id: str) -> Sample:
+        try:
+            return self._by_id[sample_id]
+        except KeyError:
+            raise KeyError(f"no sample with id {sample_id!r} in {self.root / 'samples.jsonl'}") from None
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        return self.header.classes
+
+    def path(self, rel: str) -> Path:
+        return self.root / rel
+
+    def map_frame(self, map_rel: str, *, sample: Sample | None = None) -> MapFrame:
+        """The georeference of a base map, from its sidecar JSON (the PNG is not read)."""
+        if map_rel in self._frames:
+            return self._frames[map_rel]
+        png = self.root / map_rel
+        sidecar = png.with_suffix(".json")
+        src = dict(file=self.root / "samples.jsonl", line=sample.line if sample else None, key="map")
+        if not png.is_file():
+            raise DatasetError(f"map raster not found: {png}", **src)
+        if not sidecar.is_file():
+            raise DatasetError(f"georeference sidecar not found: {sidecar}", **src)
+        try:
+            d = json.loads(sidecar.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"malformed JSON ({e.msg})", file=sidecar, line=e.lineno) from None
+        if not isinstance(d, Mapping):
+            raise DatasetError("must be a JSON object", file=sidecar)
+        for k in ("resolution_m", "bounds"):
+            if k not in d:
+                raise DatasetError("missing required key", file=sidecar, key=k)
+        res = _num(d["resolution_m"], file=sidecar, line=None, key="resolution_m", positive=True)
+        b = _bounds(d["bounds"], file=sidecar, line=None, key="bounds")
+        try:
+            frame = MapFrame(b, res)
+        except ValueError as e:
+            raise DatasetError(str(e), file=sidecar, key="bounds") from None
+        self._frames[map_rel] = frame
+        return frame
+
+    def load_map(self, map_rel: str, *, sample: Sample | None = None) -> MapRaster:
+        if self._map_cache is not None and self._map_cache[0] == map_rel:
+            return self._map_cache[1]
+        frame = self.map_frame(map_rel, sample=sample)
+        png = self.root / map_rel
+        layers = read_bitmask_png(png, len(self.classes))
+        if layers.shape[1:] != frame.shape:
+            raise DatasetError(f"raster is {layers.shape[2]} x {layers.shape[1]} px but its sidecar "
+                               f"bounds at {frame.resolution} m/px need {frame.shape[1]} x {frame.shape[0]}",
+                               file=png)
+        m = MapRaster(layers, self.classes, frame)
+        self._map_cache = (map_rel, m)
+        return m
+
+    def window_bounds(self, sample: Sample) -> tuple[float, float, float, float]:
+        frame = self.map_frame(sample.map, sample=sample)
+        if sample.window is None:
+            return frame.bounds
+        if not frame.contains(sample.window):
+            raise DatasetError(f"window {list(sample.window)} is not inside the map bounds "
+                               f"{list(frame.bounds)}", file=self.root / "samples.jsonl",
+                               line=sample.line, key="window")
+        return sample.window
+
+    def grid(self, sample: Sample) -> SearchGrid:
+        return SearchGrid(self.window_bounds(sample), self.header.grid_cells)
+
+    def load_window(self, sample: Sample) -> tuple[MapRaster, SearchGrid]:
+        """The map crop covering the sample's search window, and the window's grid."""
+        grid = self.grid(sample)
+        return self.load_map(sample.map, sample=sample).crop(grid.window), grid
+
+    def _load_query_png(self, rel: str, valid_rel: str | None, res: float, sample: Sample, key: str) -> BEVRaster:
+        samples_path = self.root / "samples.jsonl"
+        layers = read_bitmask_png(self.root / rel, len(self.classes), key=key,
+                                  file_for_errors=samples_path, line=sample.line)
+        frame = EgoFrame(layers.shape[1:], res)
+        valid = None
+        if valid_rel is not None:
+            import cv2
+
+            vp = self.root / valid_rel
+            img = cv2.imread(str(vp), cv2.IMREAD_UNCHANGED) if vp.is_file() else None
+            if img is None:
+                raise DatasetError(f"validity mask not found or unreadable: {vp}", file=samples_path,
+                                   line=sample.line, key=key + "_valid" if key == "query" else key)
+            if img.shape != frame.shape:
+                raise DatasetError(f"validity mask shape {img.shape} != query shape {frame.shape}",
+                                   file=samples_path, line=sample.line, key="query_valid")
+            valid = img > 0
+        return BEVRaster(layers.astype(np.float32), self.classes, frame, valid)
+
+    def load_query(self, sample: Sample) -> BEVRaster:
+        if sample.query is None:
+            raise DatasetError("sample has no 'query' raster (build one from its sensors)",
+                               file=self.root / "samples.jsonl", line=sample.line, key="query")
+        return self._load_query_png(sample.query, sample.query_valid, sample.query_resolution_m, sample, "query")
+
+    def load_history(self, sample: Sample) -> list[tuple[BEVRaster, Pose2D]]:
+        """Earlier frames, oldest first, each with its pose relative to the current ego frame."""
+        return [(self._load_query_png(h.query, h.query_valid, sample.query_resolution_m, sample,
+                                      f"history[{j}].query"), h.rel_pose)
+                for j, h in enumerate(sample.history)]
+
+    def sensor_path(self, rel: str) -> Path:
+        return self.root / rel
+
+
+def validate_dataset(root: str | Path, *, deep: bool = True) -> tuple[Dataset | None, list[str], dict]:
+    """Check a dataset against format v1.
+
+    Returns ``(dataset or None, errors, summary)``. With ``deep`` every referenced file
+    is opened and every raster's shape checked; errors are collected, not stopped at.
+    """
+    errors: list[str] = []
+    try:
+        ds = Dataset(root)
+    except (DatasetError, InputError) as e:
+        return None, [str(e)], {}
+    samples_path = ds.root / "samples.jsonl"
+    maps = {}
+    present = {k: 0 for k in ("window", "pose", "query", "history", "context", "sensors", "query_valid")}
+    for s in ds.samples:
+        for k in present:
+            if getattr(s, k):
+                present[k] += 1
+        try:
+            if s.map not in maps:
+                maps[s.map] = ds.map_frame(s.map, sample=s)
+                if deep:
+                    ds.load_map(s.map, sample=s)
+            ds.window_bounds(s)
+            if deep and s.query is not None:
+                q = ds.load_query(s)
+                if s.history:
+                    for hq, _ in ds.load_history(s):
+                        if hq.shape != q.shape:
+                            raise DatasetError(f"history raster shape {hq.shape} != query shape {q.shape}",
+                                               file=samples_path, line=s.line, key="history")
+            if deep and s.sensors:
+                for key, rel in _sensor_files(s.sensors):
+                    if not (ds.root / rel).is_file():
+                        raise DatasetError(f"sensor file not found: {ds.root / rel}", file=samples_path,
+                                           line=s.line, key=key)
+        except (DatasetError, InputError) as e:
+            errors.append(str(e))
+    summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps), "classes": list(ds.classes),
+               "grid_cells": ds.header.grid_cells, "optional_fields": present,
+               "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)}}
+    return ds, errors, summary
+
+
+def _sensor_files(sensors: Mapping) -> list[tuple[str, str]]:
+    out = []
+    if isinstance(sensors.get("lidar"), str):
+        out.append(("sensors.lidar", sensors["lidar"]))
+    for j, c in enumerate(sensors.get("cameras", []) or []):
+        out.append((f"sensors.cameras[{j}].image", c["image"]))
+    for j, rel in enumerate(sensors.get("lidar_history", []) or []):
+        if isinstance(rel, Mapping) and isinstance(rel.get("lidar"), str):
+            out.append((f"sensors.lidar_history[{j}].lidar", rel["lidar"]))
+    return out
+
+
+# --- writer ----------------------------------------------------------------------------
+class DatasetWriter:
+    """Write a dataset in format v1, one sample line at a time (flushed as it goes).
+
+    Examples
+    --------
+    >>> w = DatasetWriter(out, classes=CLASSES, grid_cells=10)      # doctest: +SKIP
+    >>> w.add_map("town", map_raster)                               # doctest: +SKIP
+    >>> w.add_sample(Sample(...), query=bev)                        # doctest: +SKIP
+    >>> w.close()                                                   # doctest: +SKIP
+    """
+
+    def __init__(self, root: str | Path, *, classes: Sequence[str] = CLASSES, grid_cells: int = 10,
+                 overwrite: bool = False):
+        self.root = Path(root)
+        self.header = DatasetHeader(tuple(classes), int(grid_cells))
+        if (self.root / "samples.jsonl").exists() and not overwrite:
+            raise FileExistsError(f"{self.root} already holds a dataset; pass overwrite=True to replace it")
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / "dataset.json").write_text(json.dumps(self.header.to_dict(), indent=2) + "\n")
+        self._f = open(self.root / "samples.jsonl", "w", encoding="utf-8")
+        self._ids: set[str] = set()
+
+    def add_map(self, name: str, raster: MapRaster) -> str:
+        """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""
+        if tuple(raster.classes) != self.header.classes:
+            raster = raster.with_classes(self.header.classes)
+        rel = f"maps/{name}.png"
+        write_bitmask_png(self.root / rel, raster.layers)
+        side = {"resolution_m": raster.resolution, "bounds": list(raster.bounds)}
+        (self.root / rel).with_suffix(".json").write_text(json.dumps(side) + "\n")
+        return rel
+
+    def write_query(self, name: str, query: BEVRaster, *, write_valid: bool | None = None) -> tuple[str, str | None]:
+        """Write queries/<name>.png (+ queries/<name>_valid.png when some pixels are unknown)."""
+        if tuple(query.classes) != self.header.classes:
+            query = query.with_classes(self.header.classes)
+        rel = f"queries/{name}.png"
+        write_bitmask_png(self.root / rel, (query.layers >= 0.5) & query.valid[None])
+        vrel = None
+        if write_valid or (write_valid is None and not query.valid.all()):
+            import cv2
+
+            vrel = f"queries/{name}_valid.png"
+            cv2.imwrite(str(self.root / vrel), query.valid.astype(np.uint8) * 255)
+        return rel, vrel
+
+    def add_sample(self, sample: Sample | Mapping) -> None:
+        d = sample.to_dict() if isinstance(sample, Sample) else dict(sample)
+        Sample.from_dict(d, file=self.root / "samples.jsonl", line=len(self._ids) + 1)  # fail early
+        if d["id"] in self._ids:
+            raise ValueError(f"duplicate sample id {d['id']!r}")
+        self._ids.add(d["id"])
+        self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --- predictions -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class Prediction:
+    """One line of predictions.jsonl."""
+
+    id: str
+    cell: tuple[int, int] | None
+    pose: Pose2D | None
+    score: float = 0.0
+    ok: bool = True
+    time_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {"id": self.id}
+        if self.cell is not None:
+            d["cell"] = [int(self.cell[0]), int(self.cell[1])]
+        if self.pose is not None:
+            d["pose"] = self.pose.to_dict()
+        d["score"] = float(self.score)
+        d["ok"] = bool(self.ok)
+        d["time_s"] = float(self.time_s)
+        for k, v in self.extra.items():
+            d.setdefault(k, v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any, *, file=None, line=None) -> "Prediction":
+        where = dict(file=file, line=line)
+        if not isinstance(d, Mapping):
+            raise InputError("each line must be a JSON object", **where)
+        if not isinstance(d.get("id"), str):
+            raise InputError("missing or non-string id", key="id", **where)
+        cell = d.get("cell")
+        if cell is not None:
+            if (not isinstance(cell, list) or len(cell) != 2
+                    or not all(isinstance(v, int) and not isinstance(v, bool) for v in cell)):
+                raise InputError(f"must be [row, col] integers, got {cell!r}", key="cell", **where)
+            cell = (cell[0], cell[1])
+        pose = Pose2D.from_dict(d["pose"], key="pose", **where) if d.get("pose") is not None else None
+        ok = d.get("ok", pose is not None)
+        if not isinstance(ok, bool):
+            raise InputError(f"must be true or false, got {ok!r}", key="ok", **where)
+        score = d.get("score", 0.0)
+        time_s = d.get("time_s", 0.0)
+        for k, v in (("score", score), ("time_s", time_s)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise InputError(f"must be a number, got {v!r}", key=k, **where)
+        extra = {k: v for k, v in d.items() if k not in {"id", "cell", "pose", "score", "ok", "time_s"}}
+        return cls(d["id"], cell, pose, float(score), ok, float(time_s), extra)
+
+
+def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dict[str, Prediction]:
+    """Read predictions.jsonl into {id: Prediction}; a later line for the same id wins.
+
+    A run killed mid-write can leave a last line without its newline. With
+    ``repair_torn_tail`` such a line is cut off (it is re-done on resume); anywhere else a
+    malformed line is an error naming the line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", file=path)
+    raw = path.read_bytes()
+    if repair_torn_tail and raw and not raw.endswith(b"\n"):
+        cut = raw.rfind(b"\n") + 1
+        last = raw[cut:]
+        try:
+            json.loads(last)
+            with open(path, "ab") as f:  # complete line that only lacks its newline
+                f.write(b"\n")
+        except json.JSONDecodeError:
+            with open(path, "r+b") as f:
+                f.truncate(cut)
+    out: dict[str, Prediction] = {}
+    for line, obj in read_jsonl(path):
+        p = Prediction.from_dict(obj, file=path, line=line)
+        out[p.id] = p
+    return out
+
+
+class PredictionWriter:
+    """Append predictions one line at a time, flushed and synced, so a killed run loses
+    at most the line being written (which :func:`read_predictions` repairs)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True)
+                                            if self.path.exists() else {})
+        self._f = open(self.path, "a", encoding="utf-8")
+
+    def write(self, pred: Prediction) -> None:
+        self._f.write(json.dumps(pred.to_dict(), separators=(",", ":")) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self.done[pred.id] = pred
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

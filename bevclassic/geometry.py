@@ -1,0 +1,349 @@
+"""The one geometry model: poses, and the metre <-> pixel conversions of every canvas.
+
+Conventions (``docs`` of the dataset format, version 1):
+
+* World frame: x east, y north, metres. Yaw counter-clockwise from +x (east), radians.
+* Ego frame: x forward, y left.
+* Continuous pixel coordinates ``(u, v)``: ``u`` along columns, ``v`` along rows,
+  integers on pixel *corners*; pixel ``(row r, col c)`` spans ``u in [c, c+1)``,
+  ``v in [r, r+1)`` and its centre is ``(c + 0.5, r + 0.5)``.
+* A map canvas is north-up: row 0 is the north edge (``y_max``), column 0 the west
+  edge (``x_min``): ``u = (x - x_min) / res``, ``v = (y_max - y) / res``.
+* An ego (query) canvas is forward-up: the ego origin is at ``(W/2, H/2)``, ego +x
+  points to row 0 and ego +y (left) to column 0: ``u = W/2 - y / res``,
+  ``v = H/2 - x / res``.
+
+OpenCV puts integer coordinates on pixel *centres*; :func:`warp_layers` is the only
+place that converts between the two conventions.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "Pose2D", "MapFrame", "EgoFrame", "wrap_angle", "angle_diff", "warp_layers",
+    "pixel_transform", "CV_FROM_CONTINUOUS",
+]
+
+# continuous (corner) pixel coordinates -> OpenCV (centre) pixel coordinates
+CV_FROM_CONTINUOUS = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+
+
+def wrap_angle(a):
+    """Wrap angle(s) in radians to ``[-pi, pi)``."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi if np.ndim(a) else \
+        (float(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+def angle_diff(a, b):
+    """Signed smallest difference ``a - b`` in radians, in ``[-pi, pi)``."""
+    return wrap_angle(np.asarray(a) - np.asarray(b)) if np.ndim(a) or np.ndim(b) else \
+        wrap_angle(float(a) - float(b))
+
+
+@dataclass(frozen=True)
+class Pose2D:
+    """A rigid 2D pose: the ego frame expressed in a parent frame.
+
+    ``p_parent = R(yaw) @ p_ego + (x, y)``. Immutable; all fields must be finite.
+    """
+
+    x: float
+    y: float
+    yaw: float
+
+    def __post_init__(self):
+        for name in ("x", "y", "yaw"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
+                raise ValueError(f"Pose2D.{name} must be a finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+
+    # -- construction -------------------------------------------------------------
+    @classmethod
+    def identity(cls) -> "Pose2D":
+        return cls(0.0, 0.0, 0.0)
+
+    @classmethod
+    def from_matrix(cls, m: np.ndarray) -> "Pose2D":
+        """From a 3x3 homogeneous rigid transform (a 4x4 is reduced to its x-y-yaw part)."""
+        m = np.asarray(m, dtype=float)
+        if m.shape == (4, 4):
+            return cls(m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0]))
+        if m.shape not in ((3, 3), (2, 3)):
+            raise ValueError(f"expected a 3x3, 2x3 or 4x4 matrix, got shape {m.shape}")
+        return cls(m[0, 2], m[1, 2], math.atan2(m[1, 0], m[0, 0]))
+
+    @classmethod
+    def from_dict(cls, d: Mapping, *, file=None, line=None, key: str = "pose") -> "Pose2D":
+        """Parse ``{"x": .., "y": .., "yaw": ..}``; errors name the file, line and key."""
+        if not isinstance(d, Mapping):
+            raise InputError(f"expected an object with x, y, yaw, got {type(d).__name__}",
+                             file=file, line=line, key=key)
+        vals = []
+        for name in ("x", "y", "yaw"):
+            if name not in d:
+                raise InputError("missing required key", file=file, line=line, key=f"{key}.{name}")
+            v = d[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise InputError(f"must be a finite number, got {v!r}", file=file, line=line,
+                                 key=f"{key}.{name}")
+            vals.append(float(v))
+        return cls(*vals)
+
+    def to_dict(self) -> dict:
+        return {"x": self.x, "y": self.y, "yaw": self.yaw}
+
+    # -- algebra --------------------------------------------------------------------
+    def matrix(self) -> np.ndarray:
+        """3x3 homogeneous matrix mapping ego points to parent points."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.array([[c, -s, self.x], [s, c, self.y], [0.0, 0.0, 1.0]])
+
+    def compose(self, other: "Pose2D") -> "Pose2D":
+        """``self ∘ other``: ``other`` is expressed in the frame of ``self``."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return Pose2D(self.x + c * other.x - s * other.y, self.y + s * other.x + c * other.y,
+                      wrap_angle(self.yaw + other.yaw))
+
+    __matmul__ = compose
+
+    def inverse(self) -> "Pose2D":
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return Pose2D(-(c * self.x + s * self.y), s * self.x - c * self.y, wrap_angle(-self.yaw))
+
+    def transform(self, points: np.ndarray) -> np.ndarray:
+        """Map (N, 2) ego points to the parent frame."""
+        p = np.asarray(points, dtype=float)
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        rot = np.array([[c, -s], [s, c]])
+        return p @ rot.T + np.array([self.x, self.y])
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.array([self.x, self.y])
+
+    def distance(self, other: "Pose2D") -> float:
+        return math.hypot(self.x - other.x, self.y - other.y)
+
+    def yaw_error(self, other: "Pose2D") -> float:
+        """Absolute heading difference in radians, in ``[0, pi]``."""
+        return abs(angle_diff(self.yaw, other.yaw))
+
+
+def _check_res(resolution: float) -> float:
+    if not (isinstance(resolution, (int, float)) and math.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"resolution must be a positive finite number, got {resolution!r}")
+    return float(resolution)
+
+
+def _shape_of(extent_m: float, resolution: float, what: str) -> int:
+    n = extent_m / resolution
+    r = round(n)
+    if r <= 0 or abs(n - r) > 1e-6 * max(1.0, abs(n)):
+        raise ValueError(f"{what} extent {extent_m} m is not a whole number of {resolution} m pixels")
+    return int(r)
+
+
+@dataclass(frozen=True)
+class MapFrame:
+    """A north-up world canvas: world bounds plus resolution.
+
+    Parameters
+    ----------
+    bounds : (x_min, y_min, x_max, y_max)
+        World metres. The extent must be a whole number of pixels.
+    resolution : float
+        Metres per pixel.
+    """
+
+    bounds: tuple[float, float, float, float]
+    resolution: float
+
+    def __post_init__(self):
+        b = tuple(float(v) for v in self.bounds)
+        if len(b) != 4 or not all(math.isfinite(v) for v in b):
+            raise ValueError(f"bounds must be 4 finite numbers, got {self.bounds!r}")
+        if not (b[2] > b[0] and b[3] > b[1]):
+            raise ValueError(f"bounds must satisfy x_max > x_min and y_max > y_min, got {b}")
+        object.__setattr__(self, "bounds", b)
+        object.__setattr__(self, "resolution", _check_res(self.resolution))
+        _shape_of(b[2] - b[0], self.resolution, "x")
+        _shape_of(b[3] - b[1], self.resolution, "y")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) in pixels."""
+        x0, y0, x1, y1 = self.bounds
+        return (_shape_of(y1 - y0, self.resolution, "y"), _shape_of(x1 - x0, self.resolution, "x"))
+
+    @property
+    def center(self) -> np.ndarray:
+        x0, y0, x1, y1 = self.bounds
+        return np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+
+    def pixel_from_world(self) -> np.ndarray:
+        """3x3 matrix: world (x, y, 1) -> continuous pixel (u, v, 1)."""
+        x0, _, _, y1 = self.bounds
+        r = self.resolution
+        return np.array([[1 / r, 0.0, -x0 / r], [0.0, -1 / r, y1 / r], [0.0, 0.0, 1.0]])
+
+    def to_pixel(self, xy) -> np.ndarray:
+        """World (..., 2) -> continuous pixel (u, v) (..., 2)."""
+        xy = np.asarray(xy, dtype=float)
+        x0, _, _, y1 = self.bounds
+        return np.stack([(xy[..., 0] - x0) / self.resolution, (y1 - xy[..., 1]) / self.resolution], -1)
+
+    def to_world(self, uv) -> np.ndarray:
+        """Continuous pixel (u, v) (..., 2) -> world (..., 2)."""
+        uv = np.asarray(uv, dtype=float)
+        x0, _, _, y1 = self.bounds
+        return np.stack([x0 + uv[..., 0] * self.resolution, y1 - uv[..., 1] * self.resolution], -1)
+
+    def rowcol(self, xy) -> np.ndarray:
+        """Integer (row, col) of the pixel holding each world point (..., 2)."""
+        uv = self.to_pixel(xy)
+        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
+
+    def pixel_center(self, row, col) -> np.ndarray:
+        return self.to_world(np.stack([np.asarray(col) + 0.5, np.asarray(row) + 0.5], -1))
+
+    def contains(self, bounds: Iterable[float], tol: float = 1e-6) -> bool:
+        a = self.bounds
+        b = tuple(bounds)
+        return (b[0] >= a[0] - tol and b[1] >= a[1] - tol and b[2] <= a[2] + tol and b[3] <= a[3] + tol)
+
+    def crop_slices(self, bounds) -> tuple[slice, slice, "MapFrame"]:
+        """Row/col slices of the pixels covering ``bounds`` and the frame of that crop.
+
+        The crop is snapped outwards to this frame's pixel grid, so its bounds may
+        exceed ``bounds`` by less than one pixel; the crop frame tells the exact ones.
+        """
+        if not self.contains(bounds):
+            raise ValueError(f"bounds {tuple(bounds)} are not inside the map bounds {self.bounds}")
+        x0, y0, x1, y1 = bounds
+        H, W = self.shape
+        eps = 1e-6
+        c0 = max(0, int(math.floor((x0 - self.bounds[0]) / self.resolution + eps)))
+        c1 = min(W, int(math.ceil((x1 - self.bounds[0]) / self.resolution - eps)))
+        r0 = max(0, int(math.floor((self.bounds[3] - y1) / self.resolution + eps)))
+        r1 = min(H, int(math.ceil((self.bounds[3] - y0) / self.resolution - eps)))
+        r = self.resolution
+        frame = MapFrame((self.bounds[0] + c0 * r, self.bounds[3] - r1 * r,
+                          self.bounds[0] + c1 * r, self.bounds[3] - r0 * r), r)
+        return slice(r0, r1), slice(c0, c1), frame
+
+
+@dataclass(frozen=True)
+class EgoFrame:
+    """A forward-up, ego-centred canvas (the BEV query).
+
+    Parameters
+    ----------
+    shape : (H, W)
+        Pixels; the paper uses 200 x 200 at 0.5 m/px (100 m x 100 m).
+    resolution : float
+        Metres per pixel.
+    """
+
+    shape: tuple[int, int]
+    resolution: float
+
+    def __post_init__(self):
+        h, w = (int(v) for v in self.shape)
+        if h <= 0 or w <= 0:
+            raise ValueError(f"shape must be positive, got {self.shape}")
+        object.__setattr__(self, "shape", (h, w))
+        object.__setattr__(self, "resolution", _check_res(self.resolution))
+
+    @classmethod
+    def square(cls, size_m: float = 100.0, resolution: float = 0.5) -> "EgoFrame":
+        n = _shape_of(size_m, resolution, "query")
+        return cls((n, n), resolution)
+
+    @property
+    def extent_m(self) -> tuple[float, float]:
+        """(forward extent, lateral extent) in metres."""
+        return (self.shape[0] * self.resolution, self.shape[1] * self.resolution)
+
+    def pixel_from_ego(self) -> np.ndarray:
+        """3x3 matrix: ego (x fwd, y left, 1) -> continuous pixel (u, v, 1)."""
+        h, w = self.shape
+        r = self.resolution
+        return np.array([[0.0, -1 / r, w / 2], [-1 / r, 0.0, h / 2], [0.0, 0.0, 1.0]])
+
+    def to_pixel(self, xy) -> np.ndarray:
+        xy = np.asarray(xy, dtype=float)
+        h, w = self.shape
+        return np.stack([w / 2 - xy[..., 1] / self.resolution, h / 2 - xy[..., 0] / self.resolution], -1)
+
+    def to_ego(self, uv) -> np.ndarray:
+        uv = np.asarray(uv, dtype=float)
+        h, w = self.shape
+        return np.stack([(h / 2 - uv[..., 1]) * self.resolution, (w / 2 - uv[..., 0]) * self.resolution], -1)
+
+    def rowcol(self, xy) -> np.ndarray:
+        uv = self.to_pixel(xy)
+        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
+
+    def pixel_centers_ego(self) -> np.ndarray:
+        """(H, W, 2) ego coordinates of every pixel centre."""
+        h, w = self.shape
+        vv, uu = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+        return self.to_ego(np.stack([uu, vv], -1))
+
+
+def pixel_transform(dst_pixel_from_metric: np.ndarray, pose: Pose2D,
+                    src_pixel_from_metric: np.ndarray) -> np.ndarray:
+    """3x3 continuous-pixel transform from a source canvas to a destination canvas.
+
+    ``pose`` expresses the source canvas' metric frame in the destination's metric
+    frame (e.g. the ego pose in the world when the source is a query and the
+    destination a map).
+    """
+    return dst_pixel_from_metric @ pose.matrix() @ np.linalg.inv(src_pixel_from_metric)
+
+
+def warp_layers(layers: np.ndarray, dst_from_src: np.ndarray, dst_shape: tuple[int, int], *,
+                interpolation: str = "linear", fill: float = 0.0) -> np.ndarray:
+    """Resample a (C, H, W) or (H, W) stack into another canvas.
+
+    Parameters
+    ----------
+    layers : ndarray, (C, H, W) or (H, W)
+        Source stack (bool, uint8 or float). Bool input is warped as float.
+    dst_from_src : (3, 3) ndarray
+        Continuous-pixel transform source -> destination (see :func:`pixel_transform`).
+    dst_shape : (H, W)
+        Destination size.
+    interpolation : {"linear", "nearest"}
+    fill : float
+        Value outside the source.
+
+    Returns
+    -------
+    ndarray, (C, H, W) or (H, W), float32 (bool input with "nearest" stays bool).
+    """
+    import cv2
+
+    squeeze = layers.ndim == 2
+    stack = layers[None] if squeeze else layers
+    was_bool = stack.dtype == bool
+    src = stack.astype(np.float32) if stack.dtype != np.float32 else stack
+    m = CV_FROM_CONTINUOUS @ np.asarray(dst_from_src, float) @ np.linalg.inv(CV_FROM_CONTINUOUS)
+    flags = {"linear": cv2.INTER_LINEAR, "nearest": cv2.INTER_NEAREST}[interpolation]
+    h, w = int(dst_shape[0]), int(dst_shape[1])
+    out = np.empty((src.shape[0], h, w), np.float32)
+    # cv2 handles at most 4 channels per call reliably for remap; warp layer by layer
+    for i in range(src.shape[0]):
+        out[i] = cv2.warpAffine(src[i], m[:2], (w, h), flags=flags,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=float(fill))
+    if was_bool and interpolation == "nearest":
+        out = out > 0.5
+    return out[0] if squeeze else out

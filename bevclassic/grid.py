@@ -1,0 +1,94 @@
+"""The search window and its grid of cells (the coarse stage's answer space).
+
+The window (paper: 500 m x 500 m) is cut into ``n x n`` equal cells (paper: 10 x 10
+cells of 50 m). Row 0 is the north edge, column 0 the west edge, like the map.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["SearchGrid"]
+
+
+@dataclass(frozen=True)
+class SearchGrid:
+    """A search window in world metres cut into ``cells x cells`` equal cells."""
+
+    window: tuple[float, float, float, float]
+    cells: int = 10
+
+    def __post_init__(self):
+        w = tuple(float(v) for v in self.window)
+        if len(w) != 4 or not all(math.isfinite(v) for v in w) or not (w[2] > w[0] and w[3] > w[1]):
+            raise ValueError(f"window must be finite [x_min, y_min, x_max, y_max], got {self.window!r}")
+        if not isinstance(self.cells, (int, np.integer)) or self.cells < 1:
+            raise ValueError(f"cells must be a positive integer, got {self.cells!r}")
+        object.__setattr__(self, "window", w)
+        object.__setattr__(self, "cells", int(self.cells))
+
+    @property
+    def cell_size(self) -> tuple[float, float]:
+        """(width along x, height along y) of one cell, metres."""
+        x0, y0, x1, y1 = self.window
+        return ((x1 - x0) / self.cells, (y1 - y0) / self.cells)
+
+    def cell_of(self, xy) -> tuple[int, int]:
+        """(row, col) of the cell holding world point ``xy``; points on the window's far
+        edges belong to the last cell. Raises if the point lies outside the window."""
+        x, y = float(xy[0]), float(xy[1])
+        x0, y0, x1, y1 = self.window
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            raise ValueError(f"point ({x:.2f}, {y:.2f}) is outside the window {self.window}")
+        cw, ch = self.cell_size
+        col = min(self.cells - 1, int((x - x0) // cw))
+        row = min(self.cells - 1, int((y1 - y) // ch))
+        return (row, col)
+
+    def contains(self, xy) -> bool:
+        x0, y0, x1, y1 = self.window
+        return bool(x0 <= xy[0] <= x1 and y0 <= xy[1] <= y1)
+
+    def cell_bounds(self, row: int, col: int) -> tuple[float, float, float, float]:
+        self._check(row, col)
+        x0, _, _, y1 = self.window
+        cw, ch = self.cell_size
+        return (x0 + col * cw, y1 - (row + 1) * ch, x0 + (col + 1) * cw, y1 - row * ch)
+
+    def cell_center(self, row: int, col: int) -> np.ndarray:
+        b = self.cell_bounds(row, col)
+        return np.array([(b[0] + b[2]) / 2, (b[1] + b[3]) / 2])
+
+    def block_bounds(self, row: int, col: int, radius: int = 1) -> tuple[float, float, float, float]:
+        """Bounds of the (2r+1) x (2r+1) block of cells around (row, col), clipped at the
+        window edge (the block shrinks; scale is never changed)."""
+        self._check(row, col)
+        r0, r1 = max(0, row - radius), min(self.cells - 1, row + radius)
+        c0, c1 = max(0, col - radius), min(self.cells - 1, col + radius)
+        a = self.cell_bounds(r1, c0)
+        b = self.cell_bounds(r0, c1)
+        return (a[0], a[1], b[2], b[3])
+
+    def neighbours(self, row: int, col: int, radius: int = 1) -> list[tuple[int, int]]:
+        self._check(row, col)
+        return [(r, c) for r in range(max(0, row - radius), min(self.cells, row + radius + 1))
+                for c in range(max(0, col - radius), min(self.cells, col + radius + 1))]
+
+    def all_cells(self) -> list[tuple[int, int]]:
+        return [(r, c) for r in range(self.cells) for c in range(self.cells)]
+
+    def cell_index(self, row: int, col: int) -> int:
+        """Flat index ``row * cells + col`` (the learned retriever's logit index)."""
+        self._check(row, col)
+        return row * self.cells + col
+
+    def _check(self, row, col):
+        if not (0 <= row < self.cells and 0 <= col < self.cells):
+            raise ValueError(f"cell ({row}, {col}) outside a {self.cells} x {self.cells} grid")
+
+    @staticmethod
+    def cells_within(a: tuple[int, int], b: tuple[int, int], radius: int = 1) -> bool:
+        """True if cell ``a`` lies within ``radius`` rows and columns of ``b`` (top-3x3)."""
+        return abs(a[0] - b[0]) <= radius and abs(a[1] - b[1]) <= radius

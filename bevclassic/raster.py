@@ -1,0 +1,248 @@
+"""Semantic rasters that carry their geometry: BEV queries and base maps.
+
+A raster is a class stack ``layers`` of shape (C, H, W) plus its class names and
+its canvas (:class:`~bevclassic.geometry.EgoFrame` for a BEV query,
+:class:`~bevclassic.geometry.MapFrame` for a base map). BEV rasters also carry a
+validity mask: pixels the sensors did not observe are *unknown*, not "no road".
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
+
+__all__ = [
+    "CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
+    "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
+]
+
+#: The paper's six classes, in the order of the dataset format's default header.
+CLASSES: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_line",
+                            "carpark_area", "divider")
+
+
+def _check_classes(classes: Sequence[str], n_layers: int) -> tuple[str, ...]:
+    classes = tuple(str(c) for c in classes)
+    if len(classes) != n_layers:
+        raise ValueError(f"{n_layers} layers but {len(classes)} class names {classes}")
+    if len(set(classes)) != len(classes):
+        raise ValueError(f"duplicate class names in {classes}")
+    return classes
+
+
+@dataclass(frozen=True, eq=False)
+class BEVRaster:
+    """An ego-centred, forward-up semantic raster (a BEV query).
+
+    Attributes
+    ----------
+    layers : ndarray, (C, H, W) float32 in [0, 1]
+        Per-class evidence (1 = the class is there).
+    classes : tuple of str
+        Name of each layer.
+    frame : EgoFrame
+        Canvas geometry (shape, resolution; ego origin at the centre).
+    valid : ndarray, (H, W) bool
+        True where the sensors observed the ground; False = unknown.
+    """
+
+    layers: np.ndarray
+    classes: tuple[str, ...]
+    frame: EgoFrame
+    valid: np.ndarray = field(default=None)
+
+    def __post_init__(self):
+        layers = np.asarray(self.layers)
+        if layers.ndim != 3:
+            raise ValueError(f"layers must be (C, H, W), got shape {layers.shape}")
+        if layers.shape[1:] != self.frame.shape:
+            raise ValueError(f"layers shape {layers.shape[1:]} != frame shape {self.frame.shape}")
+        layers = layers.astype(np.float32, copy=False)
+        if not np.all(np.isfinite(layers)):
+            raise ValueError("layers contain NaN or inf")
+        object.__setattr__(self, "layers", layers)
+        object.__setattr__(self, "classes", _check_classes(self.classes, layers.shape[0]))
+        valid = np.ones(self.frame.shape, bool) if self.valid is None else np.asarray(self.valid, bool)
+        if valid.shape != self.frame.shape:
+            raise ValueError(f"valid mask shape {valid.shape} != frame shape {self.frame.shape}")
+        object.__setattr__(self, "valid", valid)
+
+    @property
+    def resolution(self) -> float:
+        return self.frame.resolution
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.frame.shape
+
+    def layer(self, name: str) -> np.ndarray:
+        return self.layers[self.classes.index(name)]
+
+    def with_classes(self, classes: Sequence[str]) -> "BEVRaster":
+        """Reorder / subset / extend layers to ``classes`` (missing ones are empty)."""
+        out = np.zeros((len(classes),) + self.shape, np.float32)
+        for i, c in enumerate(classes):
+            if c in self.classes:
+                out[i] = self.layers[self.classes.index(c)]
+        return BEVRaster(out, tuple(classes), self.frame, self.valid)
+
+    def resampled(self, resolution: float, shape: tuple[int, int] | None = None) -> "BEVRaster":
+        """The same ego area at another resolution (linear for layers, nearest for validity)."""
+        if shape is None:
+            fh, fl = self.frame.extent_m
+            shape = (int(round(fh / resolution)), int(round(fl / resolution)))
+        dst = EgoFrame(shape, resolution)
+        m = pixel_transform(dst.pixel_from_ego(), Pose2D.identity(), self.frame.pixel_from_ego())
+        layers = warp_layers(self.layers, m, dst.shape, interpolation="linear")
+        valid = warp_layers(self.valid.astype(np.float32), m, dst.shape, interpolation="linear") > 0.5
+        return BEVRaster(layers, self.classes, dst, valid)
+
+    def to_bitmask(self, threshold: float = 0.5) -> np.ndarray:
+        """(H, W) uint8 bitmask; unknown pixels are 0 (the format has no 'unknown')."""
+        return encode_bitmask((self.layers >= threshold) & self.valid[None])
+
+
+@dataclass(frozen=True, eq=False)
+class MapRaster:
+    """A north-up base map raster with its world bounds.
+
+    Attributes
+    ----------
+    layers : ndarray, (C, H, W) bool
+    classes : tuple of str
+    frame : MapFrame
+    """
+
+    layers: np.ndarray
+    classes: tuple[str, ...]
+    frame: MapFrame
+
+    def __post_init__(self):
+        layers = np.asarray(self.layers)
+        if layers.ndim != 3:
+            raise ValueError(f"layers must be (C, H, W), got shape {layers.shape}")
+        if layers.shape[1:] != self.frame.shape:
+            raise ValueError(f"layers shape {layers.shape[1:]} != frame shape {self.frame.shape} "
+                             f"for bounds {self.frame.bounds} at {self.frame.resolution} m/px")
+        object.__setattr__(self, "layers", layers.astype(bool, copy=False))
+        object.__setattr__(self, "classes", _check_classes(self.classes, layers.shape[0]))
+
+    @property
+    def resolution(self) -> float:
+        return self.frame.resolution
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        return self.frame.bounds
+
+    def layer(self, name: str) -> np.ndarray:
+        return self.layers[self.classes.index(name)]
+
+    def crop(self, bounds) -> "MapRaster":
+        """The part covering ``bounds`` (snapped outwards to whole pixels)."""
+        rs, cs, frame = self.frame.crop_slices(bounds)
+        return MapRaster(self.layers[:, rs, cs], self.classes, frame)
+
+    def with_classes(self, classes: Sequence[str]) -> "MapRaster":
+        out = np.zeros((len(classes),) + self.frame.shape, bool)
+        for i, c in enumerate(classes):
+            if c in self.classes:
+                out[i] = self.layers[self.classes.index(c)]
+        return MapRaster(out, tuple(classes), self.frame)
+
+    def to_bitmask(self) -> np.ndarray:
+        return encode_bitmask(self.layers)
+
+
+# --- bitmask codec ---------------------------------------------------------------------
+def encode_bitmask(layers: np.ndarray) -> np.ndarray:
+    """(C, H, W) bool -> (H, W) uint8 with bit ``1 << i`` set where class ``i`` is present."""
+    layers = np.asarray(layers, bool)
+    if layers.shape[0] > 8:
+        raise ValueError(f"a bitmask holds at most 8 classes, got {layers.shape[0]}")
+    out = np.zeros(layers.shape[1:], np.uint8)
+    for i in range(layers.shape[0]):
+        out |= (layers[i].astype(np.uint8) << i)
+    return out
+
+
+def decode_bitmask(mask: np.ndarray, n_classes: int) -> np.ndarray:
+    """(H, W) uint8 -> (C, H, W) bool."""
+    mask = np.asarray(mask)
+    if mask.dtype != np.uint8 or mask.ndim != 2:
+        raise ValueError(f"bitmask must be a 2D uint8 array, got {mask.dtype} {mask.shape}")
+    return np.stack([(mask >> i) & 1 for i in range(n_classes)]).astype(bool)
+
+
+def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None,
+                     file_for_errors: str | Path | None = None, line: int | None = None) -> np.ndarray:
+    """Read a single-channel 8-bit PNG bitmask and decode it to (C, H, W) bool.
+
+    Errors name the referencing file, line and key when given, and the PNG itself.
+    """
+    import cv2
+
+    path = Path(path)
+    where = dict(file=file_for_errors or path, line=line, key=key)
+    if not path.is_file():
+        raise InputError(f"raster file not found: {path}", **where)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"cannot decode image {path} (not a PNG?)", **where)
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise InputError(f"{path} must be a single-channel 8-bit PNG, got "
+                         f"{img.dtype} with shape {img.shape}", **where)
+    if n_classes < 8 and np.any(img >> n_classes):
+        raise InputError(f"{path} sets bits above the {n_classes} declared classes", **where)
+    return decode_bitmask(img, n_classes)
+
+
+def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
+    """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    if not cv2.imwrite(str(tmp), encode_bitmask(layers)):
+        raise OSError(f"could not write {path}")
+    tmp.replace(path)
+
+
+# --- map <-> query ---------------------------------------------------------------------
+def render_query(map_raster: MapRaster, pose: Pose2D, frame: EgoFrame | None = None, *,
+                 interpolation: str = "nearest") -> BEVRaster:
+    """Render the ground-truth BEV query seen by an ego vehicle at ``pose`` on the map.
+
+    Pixels that fall outside the map are marked invalid.
+    """
+    frame = frame or EgoFrame.square(100.0, map_raster.resolution)
+    # query pixel -> map pixel
+    map_from_query = pixel_transform(map_raster.frame.pixel_from_world(), pose, frame.pixel_from_ego())
+    query_from_map = np.linalg.inv(map_from_query)
+    layers = warp_layers(map_raster.layers.astype(np.float32), query_from_map, frame.shape,
+                         interpolation=interpolation)
+    inside = warp_layers(np.ones(map_raster.frame.shape, np.float32), query_from_map, frame.shape,
+                         interpolation="nearest", fill=0.0) > 0.5
+    return BEVRaster(np.clip(layers, 0, 1), map_raster.classes, frame, inside)
+
+
+def project_query_to_map(query: BEVRaster, pose: Pose2D, map_frame: MapFrame, *,
+                         interpolation: str = "nearest") -> tuple[np.ndarray, np.ndarray]:
+    """Project a BEV query onto a map canvas at ``pose``.
+
+    Returns
+    -------
+    layers : (C, H, W) float32 on ``map_frame``
+    valid : (H, W) bool, where the query had observed pixels.
+    """
+    map_from_query = pixel_transform(map_frame.pixel_from_world(), pose, query.frame.pixel_from_ego())
+    layers = warp_layers(query.layers, map_from_query, map_frame.shape, interpolation=interpolation)
+    valid = warp_layers(query.valid.astype(np.float32), map_from_query, map_frame.shape,
+                        interpolation="nearest") > 0.5
+    return layers, valid

@@ -1,0 +1,139 @@
+"""Stages by name: built-ins register with :func:`register`, plugins via entry points.
+
+Each registered class has a nested dataclass ``Config``; :func:`create` builds it
+from a mapping and raises on unknown keys. Third-party packages add stages through
+the entry-point group ``bevclassic.plugins``: each entry point is a module (or a
+callable) that, when loaded, calls :func:`register`. A plugin that fails to import
+is recorded with its error (:func:`plugin_errors`) and does not break the others.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import traceback
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+from .config import from_mapping, to_mapping
+from .errors import ConfigError
+
+__all__ = ["KINDS", "register", "get", "create", "available", "plugin_errors", "describe",
+           "load_plugins"]
+
+KINDS = ("segmenter", "retriever", "aligner")
+ENTRY_POINT_GROUP = "bevclassic.plugins"
+
+# modules whose import registers the built-in stages of each kind
+_BUILTIN_MODULES = {
+    "segmenter": ("bevclassic.segmentation",),
+    "retriever": ("bevclassic.retrieval",),
+    "aligner": ("bevclassic.alignment",),
+}
+
+
+@dataclass(frozen=True)
+class Entry:
+    kind: str
+    name: str
+    cls: type
+    source: str  # "builtin" or the entry point / module that registered it
+    summary: str
+
+
+_registry: dict[str, dict[str, Entry]] = {k: {} for k in KINDS}
+_loaded_builtins: set[str] = set()
+_plugins_loaded = False
+_plugin_errors: dict[str, str] = {}
+
+
+def register(kind: str, name: str, *, source: str | None = None) -> Callable[[type], type]:
+    """Class decorator: make ``cls`` available as stage ``name`` of ``kind``.
+
+    ``cls`` must define a dataclass ``Config`` and accept it as its only constructor
+    argument.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown stage kind {kind!r}; expected one of {KINDS}")
+
+    def deco(cls: type) -> type:
+        cfg = getattr(cls, "Config", None)
+        if cfg is None or not dataclasses.is_dataclass(cfg):
+            raise TypeError(f"{cls.__name__} must define a dataclass 'Config' to be registered")
+        src = source or ("builtin" if cls.__module__.startswith("bevclassic.") else cls.__module__)
+        doc = (cls.__doc__ or "").strip().splitlines()
+        _registry[kind][name] = Entry(kind, name, cls, src, doc[0] if doc else "")
+        return cls
+
+    return deco
+
+
+def _ensure_builtins(kind: str) -> None:
+    for mod in _BUILTIN_MODULES[kind]:
+        if mod in _loaded_builtins:
+            continue
+        _loaded_builtins.add(mod)
+        importlib.import_module(mod)
+
+
+def load_plugins(force: bool = False) -> dict[str, str]:
+    """Load every ``bevclassic.plugins`` entry point once; return {name: error} failures."""
+    global _plugins_loaded
+    if _plugins_loaded and not force:
+        return dict(_plugin_errors)
+    _plugins_loaded = True
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            obj = ep.load()
+            if callable(obj) and not isinstance(obj, type):
+                obj()
+        except Exception as exc:  # noqa: BLE001 - a broken plugin must not break the others
+            _plugin_errors[ep.name] = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+    return dict(_plugin_errors)
+
+
+def plugin_errors() -> dict[str, str]:
+    load_plugins()
+    return dict(_plugin_errors)
+
+
+def _entries(kind: str) -> dict[str, Entry]:
+    if kind not in KINDS:
+        raise ConfigError(f"unknown stage kind {kind!r}; expected one of {KINDS}")
+    _ensure_builtins(kind)
+    load_plugins()
+    return _registry[kind]
+
+
+def available(kind: str) -> list[str]:
+    return sorted(_entries(kind))
+
+
+def get(kind: str, name: str) -> Entry:
+    entries = _entries(kind)
+    if name not in entries:
+        import difflib
+
+        close = difflib.get_close_matches(name, list(entries), n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        raise ConfigError(f"unknown {kind} '{name}'{hint} (available: {', '.join(sorted(entries))})")
+    return entries[name]
+
+
+def create(kind: str, name: str, options: Mapping[str, Any] | None = None) -> Any:
+    """Instantiate stage ``name`` of ``kind`` with ``options`` (unknown keys raise)."""
+    entry = get(kind, name)
+    cfg = from_mapping(entry.cls.Config, options or {}, where=f"{kind}[{name}]")
+    return entry.cls(cfg)
+
+
+def describe(kind: str) -> list[dict]:
+    """Name, source, summary and config fields with defaults of every stage of ``kind``."""
+    out = []
+    for name in available(kind):
+        e = _registry[kind][name]
+        defaults = to_mapping(e.cls.Config())
+        out.append({"kind": kind, "name": name, "source": e.source, "summary": e.summary,
+                    "config": defaults})
+    return out

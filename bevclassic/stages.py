@@ -1,0 +1,143 @@
+"""The pipeline's stages as small Protocols, and the typed values that flow between them.
+
+segment (sensors -> :class:`BEVRaster`) -> retrieve (query + map window -> ranked
+:class:`Candidate` s in a :class:`Retrieval`) -> align (query + map + candidate ->
+:class:`Alignment`). A failed estimate is a value with ``ok=False`` and a
+``reason``, never ``None``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from .geometry import Pose2D
+from .grid import SearchGrid
+from .raster import BEVRaster, MapRaster
+
+__all__ = [
+    "Candidate", "Retrieval", "Alignment", "Segmenter", "Retriever", "Aligner", "MapIndex",
+    "SensorInput",
+]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One coarse hypothesis: a grid cell, optionally a full pose, and its score."""
+
+    cell: tuple[int, int]
+    score: float
+    pose: Pose2D | None = None
+    #: alternative headings (radians) with their scores, best first, for the fine stage
+    headings: tuple[tuple[float, float], ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class Retrieval:
+    """The coarse stage's answer for one query.
+
+    Attributes
+    ----------
+    candidates : tuple of Candidate, best first
+    cell_scores : (n, n) float ndarray, the best score found in each grid cell
+        (row 0 north); ``-inf`` where nothing was evaluated.
+    margin : float
+        Best minus second-best *cell* score outside the best cell's 3x3 block,
+        normalised to [0, 1]; small = ambiguous.
+    ok : bool
+    reason : str
+        Why the retrieval is not ok (e.g. "query has no valid pixels").
+    debug : dict
+        Method-specific arrays for pictures (score surfaces ...).
+    """
+
+    candidates: tuple[Candidate, ...]
+    cell_scores: np.ndarray
+    margin: float = 0.0
+    ok: bool = True
+    reason: str = ""
+    debug: dict = field(default_factory=dict)
+
+    @property
+    def best(self) -> Candidate | None:
+        return self.candidates[0] if self.candidates else None
+
+    @classmethod
+    def failed(cls, reason: str, cells: int) -> "Retrieval":
+        return cls((), np.full((cells, cells), -np.inf), 0.0, False, reason)
+
+
+@dataclass(frozen=True, eq=False)
+class Alignment:
+    """The fine stage's answer: a world pose, its support, and ``ok`` with a reason.
+
+    Attributes
+    ----------
+    pose : Pose2D or None
+        The ego pose in the world frame; present when ``ok`` (and possibly when a
+        low-confidence estimate exists, for debugging).
+    ok : bool
+    reason : str
+        Empty when ok; otherwise why the estimate was declined.
+    confidence : float in [0, 1]
+        Higher = more likely right; compare against the aligner's documented threshold.
+    inliers : int
+        Feature inliers (feature aligners) or 0.
+    transform : (3, 3) ndarray or None
+        The fitted transform, query continuous pixels -> map-window continuous pixels.
+    debug : dict
+        Method-specific data for pictures (matches, correlation surface ...).
+    """
+
+    pose: Pose2D | None
+    ok: bool
+    reason: str = ""
+    confidence: float = 0.0
+    inliers: int = 0
+    transform: np.ndarray | None = None
+    debug: dict = field(default_factory=dict)
+
+    @classmethod
+    def failed(cls, reason: str, **kw) -> "Alignment":
+        return cls(kw.pop("pose", None), False, reason, **kw)
+
+
+@dataclass(frozen=True, eq=False)
+class SensorInput:
+    """What a segmenter gets: a sample's raw sensors (paths resolved) and its context."""
+
+    sensors: dict
+    context: dict
+    root: Any = None  # dataset folder, for relative paths
+    query: BEVRaster | None = None
+
+
+class MapIndex(Protocol):
+    """What a retriever precomputes once per map window (must be picklable / savable)."""
+
+    grid: SearchGrid
+
+
+@runtime_checkable
+class Segmenter(Protocol):
+    """Sensors -> BEV raster."""
+
+    def segment(self, inputs: SensorInput) -> BEVRaster: ...
+
+
+@runtime_checkable
+class Retriever(Protocol):
+    """Coarse stage: rank the grid cells of a map window for a query."""
+
+    def prepare(self, window: MapRaster, grid: SearchGrid) -> Any: ...
+
+    def retrieve(self, query: BEVRaster, index: Any) -> Retrieval: ...
+
+
+@runtime_checkable
+class Aligner(Protocol):
+    """Fine stage: the 3-DoF pose inside the 3x3 block of cells around a candidate."""
+
+    def align(self, query: BEVRaster, window: MapRaster, grid: SearchGrid,
+              candidate: Candidate) -> Alignment: ...
