@@ -1,0 +1,120 @@
+"""GeoJSON vector maps: any layer named by a feature property.
+
+Accepted: a ``FeatureCollection``, a single ``Feature``, or a bare geometry
+(``Polygon``/``MultiPolygon`` with holes, ``LineString``/``MultiLineString``).
+The class of a feature is ``properties[class_property]`` (default ``"layer"``),
+mapped through ``class_map`` (default: identity plus nuScenes/OSM-style aliases
+such as ``lane_divider`` -> ``divider``). Features of other classes are skipped and
+counted in :attr:`VectorMap.notes`. A bare geometry (like the nuScenes drivable-area
+files) takes ``default_class``, or the class named in the file name
+(``onenorth_drivable_area.json`` -> ``drivable_area``).
+
+Coordinates are used as they are: they must already be metres in a local frame
+(x east, y north). Lines may carry ``width_m`` and ``dashed`` properties.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+from ..errors import InputError
+from ..raster import CLASSES
+from ._json import load_json
+from .model import VectorMap, make_area, make_line
+
+__all__ = ["read_geojson", "DEFAULT_CLASS_MAP"]
+
+DEFAULT_CLASS_MAP = {c: c for c in CLASSES} | {
+    "road_divider": "divider", "lane_divider": "divider", "crosswalk": "ped_crossing",
+    "sidewalk": "walkway", "parking": "carpark_area", "road": "drivable_area",
+}
+
+_GEOMETRIES = ("Polygon", "MultiPolygon", "LineString", "MultiLineString")
+
+
+def _class_from_name(path: Path) -> str | None:
+    hits = [c for c in CLASSES if c in path.stem]
+    return hits[0] if len(hits) == 1 else None
+
+
+def read_geojson(path: str | Path, *, class_property: str = "layer", default_class: str | None = None,
+                 class_map: Mapping[str, str] | None = None, dash_m: tuple[float, float] = (3.0, 6.0),
+                 ) -> VectorMap:
+    """Read a GeoJSON file into a :class:`VectorMap`.
+
+    Parameters
+    ----------
+    path : GeoJSON file, coordinates in metres.
+    class_property : the feature property that names the layer.
+    default_class : class for features without that property (and for a bare geometry);
+        default: inferred from the file name when it names exactly one class.
+    class_map : property value -> class (default :data:`DEFAULT_CLASS_MAP`).
+    dash_m : (on, off) metres for lines with ``"dashed": true``.
+    """
+    path = Path(path)
+    src = str(path)
+    cmap = dict(DEFAULT_CLASS_MAP if class_map is None else class_map)
+    if default_class is None:
+        default_class = _class_from_name(path)
+    if default_class is not None and default_class not in CLASSES:
+        raise InputError(f"default class {default_class!r} is not one of {list(CLASSES)}", file=path)
+    d = load_json(path)
+    if not isinstance(d, Mapping) or "type" not in d:
+        raise InputError("not a GeoJSON object (no 'type')", file=path, key="type")
+    if d["type"] == "FeatureCollection":
+        feats = d.get("features")
+        if not isinstance(feats, list):
+            raise InputError("must be a list", file=path, key="features")
+        if not feats:
+            raise InputError("the FeatureCollection is empty", file=path, key="features")
+        items = [(f"features[{i}]", f) for i, f in enumerate(feats)]
+    elif d["type"] == "Feature":
+        items = [("feature", d)]
+    elif d["type"] in _GEOMETRIES:
+        items = [("geometry", {"type": "Feature", "geometry": d, "properties": {}})]
+    else:
+        raise InputError(f"unsupported GeoJSON type {d['type']!r}", file=path, key="type")
+
+    repairs: list[str] = []
+    features = []
+    skipped: dict[str, int] = {}
+    for key, feat in items:
+        if not isinstance(feat, Mapping) or not isinstance(feat.get("geometry"), Mapping):
+            raise InputError("a Feature needs a geometry object", file=path, key=f"{key}.geometry")
+        props = feat.get("properties") or {}
+        fid = str(feat.get("id", props.get("id", key)))
+        raw = props.get(class_property)
+        cls = cmap.get(raw) if raw is not None else default_class
+        if cls is None:
+            if raw is None:
+                raise InputError(f"no {class_property!r} property and no default class "
+                                 "(pass default_class)", file=path, key=f"{key}.properties")
+            skipped[str(raw)] = skipped.get(str(raw), 0) + 1
+            continue
+        geom = feat["geometry"]
+        gtype = geom.get("type")
+        coords = geom.get("coordinates")
+        if gtype not in _GEOMETRIES:
+            skipped[f"{gtype} geometry"] = skipped.get(f"{gtype} geometry", 0) + 1
+            continue
+        if not isinstance(coords, list) or not coords:
+            raise InputError("empty geometry", file=path, key=f"{key}.geometry.coordinates")
+        if gtype in ("Polygon", "MultiPolygon"):
+            polys = [coords] if gtype == "Polygon" else coords
+            for j, rings in enumerate(polys):
+                pid = fid if gtype == "Polygon" else f"{fid}[{j}]"
+                if not isinstance(rings, list) or not rings:
+                    raise InputError("polygon without rings", file=path, key=f"{key}.geometry.coordinates[{j}]")
+                f = make_area(rings[0], rings[1:], id=pid, cls=cls, source=src, repairs=repairs)
+                if f is not None:
+                    features.append(f)
+        else:
+            parts = [coords] if gtype == "LineString" else coords
+            dashed = bool(props.get("dashed", False))
+            for j, pts in enumerate(parts):
+                features.append(make_line(pts, id=fid if gtype == "LineString" else f"{fid}[{j}]", cls=cls,
+                                          width_m=props.get("width_m"), dash_m=dash_m if dashed else None,
+                                          source=src))
+    notes = tuple(f"skipped {n} feature(s) of {k!r}" for k, n in sorted(skipped.items()))
+    return VectorMap(tuple(features), frame=f"geojson:{path.stem}", source=src, repairs=tuple(repairs),
+                     notes=notes)

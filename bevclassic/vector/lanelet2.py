@@ -1,0 +1,239 @@
+"""Lanelet2 maps (OSM XML, WGS84 lat/lon) projected to a local metric frame.
+
+Projection
+----------
+Every node's (lat, lon) on the WGS84 ellipsoid (height 0) is converted to ECEF and
+then to the local east-north-up tangent plane about the map origin (default: the
+centre of the nodes' lat/lon bounding box, or ``origin=(lat, lon)``). For a city map
+of a few kilometres the tangent plane differs from a transverse Mercator projection
+about the same origin by millimetres, and unlike UTM it has no zone boundary or
+scale factor: one metre in the raster is one metre on the ground. The frame is named
+``lanelet2:enu(<lat0>,<lon0>)`` in :attr:`VectorMap.frame`.
+
+Tagging -> classes (Lanelet2 tagging specification)
+---------------------------------------------------
+* lanelet ``subtype=road|highway`` -> ``drivable_area`` polygon (left bound + reversed
+  right bound; the right bound is re-oriented to run like the left one, as Lanelet2
+  does); its centerline goes to :attr:`VectorMap.lanes` (both directions unless
+  ``one_way=yes``);
+* lanelet ``subtype=crosswalk``, and any lanelet bounded by ``zebra_marking`` lines
+  -> ``ped_crossing`` polygon; ``zebra_marking`` linestrings -> ``ped_crossing`` lines;
+* lanelet ``subtype=walkway`` and multipolygon ``subtype=walkway`` -> ``walkway``;
+* multipolygon ``subtype=parking`` -> ``carpark_area`` (outer/inner ways are joined into
+  rings);
+* linestring ``type=stop_line`` -> ``stop_line`` line (0.5 m, the German Haltlinie);
+* linestring ``type=line_thin`` (0.12 m) / ``line_thick`` (0.25 m) -> ``divider``,
+  dashed when ``subtype=dashed`` (3 m on, 6 m off, the German urban pattern).
+
+Everything else (curbstones, road borders, virtual lines, buildings, vegetation,
+traffic islands, regulatory elements) is skipped and counted in ``notes``.
+"""
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Polygon
+from shapely.ops import linemerge, polygonize
+
+from ..errors import InputError
+from .av2 import _centerline, orient_pair
+from .model import VectorMap, make_area, make_line
+
+__all__ = ["read_lanelet2", "LocalTangentPlane"]
+
+_WGS84_A = 6378137.0
+_WGS84_F = 1 / 298.257223563
+_WGS84_E2 = _WGS84_F * (2 - _WGS84_F)
+
+
+class LocalTangentPlane:
+    """WGS84 (lat, lon) degrees <-> local east/north metres about an origin (height 0).
+
+    Parameters
+    ----------
+    lat0, lon0 : origin in degrees.
+    """
+
+    def __init__(self, lat0: float, lon0: float):
+        self.lat0, self.lon0 = float(lat0), float(lon0)
+        self._o = self._ecef(np.array([self.lat0]), np.array([self.lon0]))[0]
+        la, lo = math.radians(self.lat0), math.radians(self.lon0)
+        # rows: east, north, up unit vectors in ECEF
+        self._R = np.array([[-math.sin(lo), math.cos(lo), 0.0],
+                            [-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
+                            [math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)]])
+
+    @staticmethod
+    def _ecef(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
+        la, lo = np.radians(lat_deg), np.radians(lon_deg)
+        n = _WGS84_A / np.sqrt(1 - _WGS84_E2 * np.sin(la) ** 2)
+        return np.stack([n * np.cos(la) * np.cos(lo), n * np.cos(la) * np.sin(lo),
+                         n * (1 - _WGS84_E2) * np.sin(la)], -1)
+
+    def forward(self, lat_deg, lon_deg) -> np.ndarray:
+        """(N,) lat, (N,) lon degrees -> (N, 2) east, north metres."""
+        enu = (self._ecef(np.asarray(lat_deg, float), np.asarray(lon_deg, float)) - self._o) @ self._R.T
+        return enu[..., :2]
+
+    @property
+    def name(self) -> str:
+        return f"lanelet2:enu({self.lat0:.7f},{self.lon0:.7f})"
+
+
+_DIVIDER_WIDTH = {"line_thin": 0.12, "line_thick": 0.25}
+_DASH = (3.0, 6.0)
+
+
+def read_lanelet2(path: str | Path, *, origin: tuple[float, float] | None = None) -> VectorMap:
+    """Read a Lanelet2 OSM file into a :class:`VectorMap` in a local tangent-plane frame.
+
+    Parameters
+    ----------
+    path : ``.osm`` file.
+    origin : (lat, lon) degrees of the frame origin; default the centre of the nodes'
+        bounding box.
+    """
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise InputError("map file not found", file=path)
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise InputError(f"malformed OSM XML ({e})", file=path, line=e.position[0]) from None
+    ids, lats, lons = [], [], []
+    for n in root.iter("node"):
+        try:
+            ids.append(n.attrib["id"])
+            lats.append(float(n.attrib["lat"]))
+            lons.append(float(n.attrib["lon"]))
+        except (KeyError, ValueError):
+            raise InputError("node needs id, lat and lon", file=path, key=f"node {n.get('id')}") from None
+    if not ids:
+        raise InputError("no nodes in the file", file=path, key="node")
+    lats_a, lons_a = np.array(lats), np.array(lons)
+    if origin is None:
+        origin = ((lats_a.min() + lats_a.max()) / 2, (lons_a.min() + lons_a.max()) / 2)
+    proj = LocalTangentPlane(*origin)
+    xy = proj.forward(lats_a, lons_a)
+    node_xy = dict(zip(ids, xy))
+
+    ways: dict[str, tuple[dict, list[str]]] = {}
+    for w in root.iter("way"):
+        tags = {t.get("k"): t.get("v") for t in w.findall("tag")}
+        ways[w.get("id")] = (tags, [nd.get("ref") for nd in w.findall("nd")])
+
+    def way_xy(wid: str, where: str) -> np.ndarray:
+        if wid not in ways:
+            raise InputError(f"way {wid} does not exist", file=path, key=where)
+        refs = ways[wid][1]
+        missing = [r for r in refs if r not in node_xy]
+        if missing:
+            raise InputError(f"node {missing[0]} does not exist", file=path, key=f"way {wid}")
+        return np.array([node_xy[r] for r in refs], float).reshape(-1, 2)
+
+    repairs: list[str] = []
+    features = []
+    lanes = []
+    skipped: dict[str, int] = {}
+
+    def skip(what: str):
+        skipped[what] = skipped.get(what, 0) + 1
+
+    for rel in root.iter("relation"):
+        tags = {t.get("k"): t.get("v") for t in rel.findall("tag")}
+        rtype, sub = tags.get("type"), tags.get("subtype")
+        rid = f"relation {rel.get('id')}"
+        members = [(m.get("role"), m.get("ref"), m.get("type")) for m in rel.findall("member")]
+        if rtype == "lanelet":
+            roles = {role: ref for role, ref, _ in members if role in ("left", "right")}
+            if set(roles) != {"left", "right"}:
+                raise InputError("a lanelet needs a left and a right bound", file=path, key=rid)
+            left = way_xy(roles["left"], f"{rid}.left")
+            right = way_xy(roles["right"], f"{rid}.right")
+            if len(left) < 2 or len(right) < 2:
+                raise InputError("lanelet bound with fewer than 2 nodes", file=path, key=rid)
+            right, _ = orient_pair(left, right)
+            ring = np.r_[left, right[::-1]]
+            bound_types = {ways[roles[s]][0].get("type") for s in ("left", "right")}
+            classes = []
+            if sub in ("road", "highway"):
+                classes.append("drivable_area")
+                c = _centerline(left, right)
+                lanes.append(c)
+                if tags.get("one_way", "yes") != "yes":
+                    lanes.append(LineString(np.asarray(c.coords)[::-1]))
+            elif sub == "walkway":
+                classes.append("walkway")
+            elif sub != "crosswalk":
+                skip(f"lanelet subtype={sub}")
+            if sub == "crosswalk" or "zebra_marking" in bound_types:
+                classes.append("ped_crossing")
+            for cls in classes:
+                f = make_area(ring, id=rid, cls=cls, source=src, repairs=repairs)
+                if f is not None:
+                    features.append(f)
+        elif rtype == "multipolygon":
+            cls = {"walkway": "walkway", "parking": "carpark_area"}.get(sub)
+            if cls is None:
+                skip(f"multipolygon subtype={sub}")
+                continue
+            outer = [way_xy(ref, f"{rid}.outer") for role, ref, t in members if role == "outer"]
+            inner = [way_xy(ref, f"{rid}.inner") for role, ref, t in members if role == "inner"]
+            if not outer:
+                raise InputError("a multipolygon needs outer ways", file=path, key=rid)
+            for k, poly in enumerate(_assemble(outer, inner, rid=rid, src=src, repairs=repairs)):
+                f = make_area(poly.exterior.coords, [h.coords for h in poly.interiors],
+                              id=f"{rid}[{k}]" if k else rid, cls=cls, source=src, repairs=repairs)
+                if f is not None:
+                    features.append(f)
+        else:
+            skip(f"relation type={rtype}")
+
+    for wid, (tags, refs) in ways.items():
+        wtype = tags.get("type")
+        key = f"way {wid}"
+        if wtype == "stop_line":
+            features.append(make_line(way_xy(wid, key), id=key, cls="stop_line", width_m=0.5, source=src))
+        elif wtype in _DIVIDER_WIDTH:
+            dashed = tags.get("subtype") == "dashed"
+            features.append(make_line(way_xy(wid, key), id=key, cls="divider", width_m=_DIVIDER_WIDTH[wtype],
+                                      dash_m=_DASH if dashed else None, source=src))
+        elif wtype == "zebra_marking":
+            features.append(make_line(way_xy(wid, key), id=key, cls="ped_crossing", width_m=0.5, source=src))
+    notes = tuple(f"skipped {n} {k}" for k, n in sorted(skipped.items()))
+    return VectorMap(tuple(features), frame=proj.name, source=src, repairs=tuple(repairs), notes=notes,
+                     lanes=tuple(lanes))
+
+
+def _assemble(outer: list[np.ndarray], inner: list[np.ndarray], *, rid: str, src: str,
+              repairs: list[str]) -> list[Polygon]:
+    """Join the outer and inner ways of an OSM multipolygon into polygons with holes."""
+    def rings(parts: list[np.ndarray], role: str) -> list[Polygon]:
+        lines = [LineString(p) for p in parts if len(p) >= 2]
+        merged = linemerge(lines) if len(lines) > 1 else (lines[0] if lines else LineString())
+        polys = list(polygonize(merged))
+        if not polys and lines:
+            # the ways do not close: close the merged chain and record it
+            chain = np.asarray(merged.coords) if merged.geom_type == "LineString" else \
+                np.concatenate([np.asarray(g.coords) for g in merged.geoms])
+            repairs.append(f"{rid}: {role} ways do not form a closed ring; closed the chain")
+            polys = [Polygon(chain)] if len(chain) >= 3 else []
+        return polys
+    outers = rings(outer, "outer")
+    if not outers:
+        raise InputError("outer ways enclose no area", file=src, key=rid)
+    holes = rings(inner, "inner") if inner else []
+    out = []
+    for p in outers:
+        hs = [h for h in holes if p.contains(h.representative_point())]
+        out.append(Polygon(p.exterior.coords, [h.exterior.coords for h in hs]) if hs else p)
+    if len(outers) > 1:
+        # polygonize also yields the faces between touching outers; keep each once
+        u = shapely.union_all(out)
+        out = list(u.geoms) if hasattr(u, "geoms") else [u]
+    return [p for p in out if isinstance(p, Polygon) and not p.is_empty]

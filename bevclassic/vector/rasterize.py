@@ -1,0 +1,174 @@
+"""Vector map -> base-map raster (:class:`~bevclassic.raster.MapRaster`) at any window
+and resolution.
+
+* Areas are filled with ``cv2.fillPoly`` in fixed point (``shift`` fractional bits), so
+  vertices keep sub-pixel positions: a pixel is set when its centre lies inside the
+  polygon (holes included: one polygon's rings are filled together, even-odd).
+* Lines are drawn at their physical width: a line wider than one pixel is buffered
+  into a polygon (flat caps) and filled; every line is also traced one pixel wide, so no
+  marking is ever thinner than one pixel or broken into dots. Dashes are cut along the
+  whole line before clipping, so a dash pattern does not depend on the window.
+* Only features meeting the window are drawn, each clipped to it first (an STR-tree
+  lookup), so a small window of a large city costs little.
+
+All metre -> pixel conversions go through :class:`~bevclassic.geometry.MapFrame`; the
+OpenCV half-pixel shift happens only in :func:`_to_cv`.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, MultiLineString
+from shapely.ops import substring
+
+from ..geometry import EgoFrame, MapFrame, Pose2D
+from ..raster import CLASSES, BEVRaster, MapRaster, render_query
+from .model import AreaFeature, LineFeature, VectorMap
+
+__all__ = ["rasterize", "map_frame_for", "render_vector_query", "dashed"]
+
+_SHIFT = 4
+
+
+def map_frame_for(bounds: Sequence[float], resolution: float, *, margin_m: float = 0.0,
+                  min_size_m: float = 0.0) -> MapFrame:
+    """A north-up frame covering ``bounds`` (+ margin), snapped outwards to whole pixels of
+    ``resolution`` on the global grid (multiples of the resolution), at least
+    ``min_size_m`` wide and high (grown about the centre)."""
+    x0, y0, x1, y1 = (float(v) for v in bounds)
+    x0, y0, x1, y1 = x0 - margin_m, y0 - margin_m, x1 + margin_m, y1 + margin_m
+    for lo, hi, axis in ((x0, x1, 0), (y0, y1, 1)):
+        if hi - lo < min_size_m:
+            c = (lo + hi) / 2
+            lo, hi = c - min_size_m / 2, c + min_size_m / 2
+        if axis == 0:
+            x0, x1 = lo, hi
+        else:
+            y0, y1 = lo, hi
+    r = resolution
+    eps = 1e-9
+    snap = [math.floor(x0 / r + eps) * r, math.floor(y0 / r + eps) * r,
+            math.ceil(x1 / r - eps) * r, math.ceil(y1 / r - eps) * r]
+    if snap[2] <= snap[0]:
+        snap[2] = snap[0] + r
+    if snap[3] <= snap[1]:
+        snap[3] = snap[1] + r
+    return MapFrame(tuple(round(v, 9) for v in snap), r)
+
+
+def dashed(line: LineString, dash_m: tuple[float, float]) -> MultiLineString:
+    """Cut ``line`` into dashes of ``dash_m = (on, off)`` metres starting at its first point."""
+    on, off = dash_m
+    length = line.length
+    parts = []
+    s = 0.0
+    while s < length:
+        e = min(s + on, length)
+        if e > s:
+            seg = substring(line, s, e)
+            if isinstance(seg, LineString) and seg.length > 0:
+                parts.append(seg)
+        s += on + off
+    return MultiLineString(parts) if parts else MultiLineString([line])
+
+
+def _to_cv(frame: MapFrame, coords) -> np.ndarray:
+    """World (N, 2) -> OpenCV fixed-point pixel coordinates (N, 2) int32."""
+    uv = frame.to_pixel(np.asarray(coords, float)[:, :2]) - 0.5  # OpenCV: integers on centres
+    return np.round(uv * (1 << _SHIFT)).astype(np.int32)
+
+
+def _fill(mask: np.ndarray, frame: MapFrame, geom) -> None:
+    import cv2
+
+    for poly in getattr(geom, "geoms", [geom]):
+        if poly.geom_type == "Polygon" and not poly.is_empty:
+            rings = [_to_cv(frame, poly.exterior.coords)] + [_to_cv(frame, h.coords) for h in poly.interiors]
+            cv2.fillPoly(mask, rings, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+        elif poly.geom_type in ("MultiPolygon", "GeometryCollection"):
+            _fill(mask, frame, poly)
+
+
+def _trace(mask: np.ndarray, frame: MapFrame, geom) -> None:
+    import cv2
+
+    lines = [g for g in getattr(geom, "geoms", [geom]) if g.geom_type == "LineString" and not g.is_empty]
+    if lines:
+        cv2.polylines(mask, [_to_cv(frame, g.coords) for g in lines], False, 1, thickness=1,
+                      lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+def _line_geometry(vmap: VectorMap, f: LineFeature):
+    if f.dash_m is None:
+        return f.geometry
+    cache = vmap.__dict__.setdefault("_dashes", {})  # lazy cache on the immutable map
+    g = cache.get(f.id)
+    if g is None:
+        g = cache[f.id] = dashed(f.geometry, f.dash_m)
+    return g
+
+
+def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLASSES) -> MapRaster:
+    """Draw ``vmap`` on the canvas ``frame``.
+
+    Parameters
+    ----------
+    vmap : the vector map (world metres).
+    frame : north-up canvas (bounds + resolution); see :func:`map_frame_for`.
+    classes : layer order of the result (classes absent from the map stay empty).
+
+    Returns
+    -------
+    MapRaster with layers (len(classes), H, W) bool.
+    """
+    h, w = frame.shape
+    res = frame.resolution
+    masks = {c: np.zeros((h, w), np.uint8) for c in classes}
+    x0, y0, x1, y1 = frame.bounds
+    pad = 2 * res
+    clip = (x0 - pad, y0 - pad, x1 + pad, y1 + pad)
+    for f in vmap.query(clip):
+        if f.cls not in masks:
+            continue
+        mask = masks[f.cls]
+        if isinstance(f, AreaFeature):
+            g = shapely.clip_by_rect(f.geometry, *clip)
+            if not g.is_empty:
+                _fill(mask, frame, g)
+            continue
+        line = _line_geometry(vmap, f)
+        # clip with room for the half width so buffered ends are not cut square at the edge
+        g = shapely.clip_by_rect(line, clip[0] - f.width_m, clip[1] - f.width_m,
+                                 clip[2] + f.width_m, clip[3] + f.width_m)
+        if g.is_empty:
+            continue
+        if f.width_m > res:
+            _fill(mask, frame, g.buffer(f.width_m / 2, cap_style="flat", join_style="mitre",
+                                        mitre_limit=2.0))
+        _trace(mask, frame, g)
+    layers = np.stack([masks[c].astype(bool) for c in classes]) if classes else np.zeros((0, h, w), bool)
+    return MapRaster(layers, tuple(classes), frame)
+
+
+def render_vector_query(vmap: VectorMap, pose: Pose2D, frame: EgoFrame, *,
+                        classes: Sequence[str] = CLASSES) -> BEVRaster:
+    """The ground-truth BEV query at ``pose``, drawn from the vector map.
+
+    Only the query's footprint (plus one pixel) is rasterized, north-up at the query's
+    resolution, and resampled into the ego frame with nearest neighbour; pixels outside
+    the map's bounds are marked invalid (unknown), not "no road".
+    """
+    fh, fw = frame.extent_m
+    half = 0.5 * math.hypot(fh, fw) + 2 * frame.resolution
+    local = map_frame_for((pose.x - half, pose.y - half, pose.x + half, pose.y + half), frame.resolution)
+    q = render_query(rasterize(vmap, local, classes=classes), pose, frame)
+    # outside the vector map's extent nothing is known
+    mb = vmap.bounds
+    ego_xy = frame.pixel_centers_ego().reshape(-1, 2)
+    world = pose.transform(ego_xy).reshape(frame.shape + (2,))
+    inside = ((world[..., 0] >= mb[0]) & (world[..., 0] <= mb[2]) &
+              (world[..., 1] >= mb[1]) & (world[..., 1] <= mb[3]))
+    return BEVRaster(q.layers, q.classes, frame, q.valid & inside)
