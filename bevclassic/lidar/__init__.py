@@ -1,0 +1,37 @@
+"""Lidar front end: point clouds -> BEV semantic rasters, and a simulated lidar.
+
+Modules, in pipeline order:
+
+* :mod:`.io` -- readers of every lidar format (``read_point_cloud`` -> :class:`PointCloud`);
+* :mod:`.ground` -- slope- and camber-robust ground surface;
+* :mod:`.bev` -- per-cell statistics, curbs, obstacles, polar road/walkway/validity sweep
+  (``lidar_bev`` -> :class:`LidarBEV`);
+* :mod:`.markings` -- paint from per-laser normalized intensity;
+* :mod:`.accumulate` -- several sweeps merged into the current ego frame;
+* :mod:`.simulate` -- a multi-beam lidar ray-cast against a synthetic town.
+
+Importing this package is cheap (numpy only); OpenCV/scipy load inside functions.
+"""
+from .io import LIDAR_FORMATS, PointCloud, guess_format, read_point_cloud
+from .ground import GroundConfig, GroundModel, estimate_ground
+from .markings import MarkingConfig, Markings
+from .bev import CellStats, LidarBEV, LidarBEVConfig, lidar_bev
+
+__all__ = [
+    "LIDAR_FORMATS", "PointCloud", "guess_format", "read_point_cloud",
+    "GroundConfig", "GroundModel", "estimate_ground",
+    "MarkingConfig", "Markings",
+    "CellStats", "LidarBEV", "LidarBEVConfig", "lidar_bev",
+    "accumulate", "simulate_sweep", "SimLidarConfig",
+]
+
+
+def __getattr__(name):
+    # accumulate/simulate are imported on first use so the package import stays light
+    if name == "accumulate":
+        from .accumulate import accumulate
+        return accumulate
+    if name in ("simulate_sweep", "SimLidarConfig"):
+        from . import simulate
+        return getattr(simulate, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,238 @@
+"""Ground estimation robust to slopes and cambered roads.
+
+Two steps:
+
+1. A coarse RANSAC plane through the points near the vehicle (the road the vehicle
+   stands on dominates them), which removes the global tilt of the sweep.
+2. A smooth ground height *surface* on a coarse grid (2 m cells by default): in each
+   cell a low percentile of the points near the plane, then an iterative robust fit
+   (cells far above their smoothed neighbourhood, i.e. lowest points that lie on cars or
+   walls, are rejected and refilled by normalized Gaussian convolution), then a
+   final pass with the median of the ground returns of each cell. The surface follows
+   slopes, crests and road camber a single plane cannot.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "cell_percentile"]
+
+
+@dataclass
+class GroundConfig:
+    """Options of :func:`estimate_ground`."""
+
+    #: radius around the sensor of the points the coarse plane is fitted to, metres
+    plane_radius_m: float = 25.0
+    #: RANSAC inlier distance, metres
+    plane_distance_m: float = 0.15
+    plane_iterations: int = 150
+    #: cell size of the ground height surface, metres
+    cell_m: float = 2.0
+    #: half-size of the square the surface covers, metres
+    extent_m: float = 75.0
+    #: points farther than this from the coarse plane never seed the surface, metres
+    band_m: float = 2.5
+    #: percentile of the near-plane points that estimates the ground in each cell
+    low_percentile: float = 15.0
+    #: a cell more than this above its smoothed neighbourhood is not ground, metres
+    reject_m: float = 0.25
+    #: Gaussian smoothing of the surface, in cells
+    smooth_cells: float = 1.0
+    #: points within this of the surface are ground returns, metres
+    ground_tol_m: float = 0.2
+    iterations: int = 3
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class GroundModel:
+    """A ground height surface on a square ego-frame grid.
+
+    Attributes
+    ----------
+    height : ndarray, (n, n) float32
+        Ground z (ego frame) at cell centres; row ``i`` is ego x = ``origin + (i + 0.5) * cell``
+        (x increasing with the row), column ``j`` likewise ego y.
+    support : ndarray, (n, n) bool
+        Cells with own ground returns (the rest is interpolated).
+    cell_m : float
+    origin_m : float
+        Ego x (and y) of the grid's lower edge (``-extent``).
+    plane : ndarray, (4,)
+        The coarse plane ``a x + b y + c z + d = 0`` with ``c > 0`` and unit normal.
+    """
+
+    height: np.ndarray
+    support: np.ndarray
+    cell_m: float
+    origin_m: float
+    plane: np.ndarray
+
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """Ground z at ego points (..., 2), bilinear between cell centres (clamped at the edge)."""
+        xy = np.asarray(xy, float)
+        n = self.height.shape[0]
+        fx = np.clip((xy[..., 0] - self.origin_m) / self.cell_m - 0.5, 0, n - 1.000001)
+        fy = np.clip((xy[..., 1] - self.origin_m) / self.cell_m - 0.5, 0, n - 1.000001)
+        i0 = np.floor(fx).astype(int)
+        j0 = np.floor(fy).astype(int)
+        ax = fx - i0
+        ay = fy - j0
+        h = self.height
+        return ((1 - ax) * (1 - ay) * h[i0, j0] + ax * (1 - ay) * h[i0 + 1, j0]
+                + (1 - ax) * ay * h[i0, j0 + 1] + ax * ay * h[i0 + 1, j0 + 1])
+
+    def height_above(self, xyz: np.ndarray) -> np.ndarray:
+        """(N,) height of each point (N, 3) above the ground surface, metres."""
+        return xyz[:, 2] - self.height_at(xyz[:, :2])
+
+
+def fit_plane_ransac(xyz: np.ndarray, *, distance: float, iterations: int, rng: np.random.Generator,
+                     max_tilt_deg: float = 20.0) -> np.ndarray:
+    """RANSAC plane ``(a, b, c, d)`` (unit normal, ``c > 0``) among near-horizontal planes.
+
+    Only planes tilted less than ``max_tilt_deg`` are hypotheses, so a building wall
+    can never win. The winner is refined by least squares on its inliers.
+    """
+    n = len(xyz)
+    if n < 3:
+        raise ValueError("at least 3 points are needed to fit a plane")
+    idx = rng.integers(0, n, size=(iterations, 3))
+    p0, p1, p2 = xyz[idx[:, 0]], xyz[idx[:, 1]], xyz[idx[:, 2]]
+    normal = np.cross(p1 - p0, p2 - p0)
+    norm = np.linalg.norm(normal, axis=1)
+    ok = norm > 1e-9
+    normal[ok] /= norm[ok, None]
+    normal[normal[:, 2] < 0] *= -1
+    ok &= normal[:, 2] > np.cos(np.radians(max_tilt_deg))
+    if not np.any(ok):
+        return np.array([0.0, 0.0, 1.0, -float(np.median(xyz[:, 2]))])
+    normal, p0 = normal[ok], p0[ok]
+    d = -np.sum(normal * p0, axis=1)
+    sample = xyz[rng.choice(n, size=min(n, 4000), replace=False)]
+    dist = np.abs(sample @ normal.T + d)  # (M, K)
+    best = int(np.argmax((dist < distance).sum(0)))
+    plane = np.append(normal[best], d[best])
+    inl = np.abs(xyz @ plane[:3] + plane[3]) < distance
+    if inl.sum() >= 3:
+        # z = a x + b y + c by least squares on the inliers
+        A = np.c_[xyz[inl, 0], xyz[inl, 1], np.ones(inl.sum())]
+        coef, *_ = np.linalg.lstsq(A, xyz[inl, 2], rcond=None)
+        nrm = np.array([-coef[0], -coef[1], 1.0])
+        s = np.linalg.norm(nrm)
+        plane = np.append(nrm / s, -coef[2] / s)
+    return plane
+
+
+def cell_percentile(cell: np.ndarray, values: np.ndarray, n_cells: int, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cell ``q``-th percentile (nearest rank) of ``values`` grouped by flat ``cell`` index.
+
+    Returns
+    -------
+    pct : (n_cells,) float64, NaN where a cell is empty
+    count : (n_cells,) int64
+    """
+    out = np.full(n_cells, np.nan)
+    count = np.bincount(cell, minlength=n_cells)
+    if len(cell) == 0:
+        return out, count
+    order = np.lexsort((values, cell))
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    have = count > 0
+    k = start[have] + np.minimum(count[have] - 1, np.floor(q / 100.0 * count[have]).astype(int))
+    out[have] = values[order][k]
+    return out, count
+
+
+def _smooth_fill(values: np.ndarray, weight: np.ndarray, sigma: float) -> np.ndarray:
+    """Normalized convolution: weighted Gaussian average, defined wherever any weight reaches."""
+    from scipy.ndimage import gaussian_filter
+
+    v = np.where(weight > 0, values, 0.0)
+    num = gaussian_filter(v * weight, sigma, mode="nearest")
+    den = gaussian_filter(weight.astype(float), sigma, mode="nearest")
+    return num / np.maximum(den, 1e-12), den
+
+
+def _fill_everywhere(values: np.ndarray, have: np.ndarray, sigma: float) -> np.ndarray:
+    """Smooth ``values`` where ``have``; fill the rest from ever wider neighbourhoods."""
+    out, den = _smooth_fill(values, have.astype(float), sigma)
+    s = sigma
+    holes = den < 1e-3
+    while np.any(holes) and s < values.shape[0]:
+        s *= 2
+        wide, dwide = _smooth_fill(values, have.astype(float), s)
+        out = np.where(holes, wide, out)
+        holes = holes & (dwide < 1e-3)
+    return out
+
+
+def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
+                    origin_xy: tuple[float, float] = (0.0, 0.0)) -> GroundModel:
+    """Fit the ground surface of a sweep (ego frame, z up).
+
+    Parameters
+    ----------
+    xyz : ndarray, (N, 3)
+        Points in the ego frame.
+    config : GroundConfig
+    origin_xy : (2,)
+        Where the sensor is (the centre of the plane-fitting disc).
+
+    Returns
+    -------
+    GroundModel
+    """
+    cfg = config or GroundConfig()
+    xyz = np.asarray(xyz, np.float64)
+    rng = np.random.default_rng(cfg.seed)
+    r = np.hypot(xyz[:, 0] - origin_xy[0], xyz[:, 1] - origin_xy[1])
+    near = xyz[r < cfg.plane_radius_m]
+    if len(near) < 50:
+        near = xyz
+    # the plane through the lowest half of the near points: ground is below everything else
+    low = near[near[:, 2] <= np.percentile(near[:, 2], 60)]
+    plane = fit_plane_ransac(low if len(low) >= 3 else near, distance=cfg.plane_distance_m,
+                             iterations=cfg.plane_iterations, rng=rng)
+    a, b, c, d = plane
+    z_plane = -(a * xyz[:, 0] + b * xyz[:, 1] + d) / c
+    resid = xyz[:, 2] - z_plane
+
+    n = int(round(2 * cfg.extent_m / cfg.cell_m))
+    origin = -cfg.extent_m
+    ci = np.floor((xyz[:, 0] - origin) / cfg.cell_m).astype(int)
+    cj = np.floor((xyz[:, 1] - origin) / cfg.cell_m).astype(int)
+    inside = (ci >= 0) & (ci < n) & (cj >= 0) & (cj < n)
+    band = inside & (np.abs(resid) < cfg.band_m)
+    flat = ci[band] * n + cj[band]
+    low_res, count = cell_percentile(flat, resid[band], n * n, cfg.low_percentile)
+    low_res = low_res.reshape(n, n)
+    have = (count.reshape(n, n) >= 2) & np.isfinite(low_res)
+    if not np.any(have):
+        height = np.zeros((n, n))
+    else:
+        vals = np.where(have, low_res, 0.0)
+        keep = have.copy()
+        for _ in range(cfg.iterations):
+            surf = _fill_everywhere(vals, keep, cfg.smooth_cells * 2)
+            # lowest points far above the neighbourhood lie on cars, walls or vegetation
+            keep = have & (low_res - surf < cfg.reject_m)
+        surf = _fill_everywhere(vals, keep, cfg.smooth_cells * 2)
+        # final pass: median of the ground returns of each cell (less biased than a low percentile)
+        gx = (ci[inside] * n + cj[inside])
+        gres = resid[inside]
+        is_ground = np.abs(gres - surf.reshape(-1)[gx]) < cfg.ground_tol_m
+        med, gcount = cell_percentile(gx[is_ground], gres[is_ground], n * n, 50.0)
+        med = med.reshape(n, n)
+        support = (gcount.reshape(n, n) >= 3) & np.isfinite(med)
+        height = _fill_everywhere(np.where(support, med, 0.0), support, cfg.smooth_cells) \
+            if np.any(support) else surf
+        keep = support
+    # back from plane residuals to absolute ego z at the cell centres
+    centres = origin + (np.arange(n) + 0.5) * cfg.cell_m
+    cx, cy = np.meshgrid(centres, centres, indexing="ij")
+    z0 = -(a * cx + b * cy + d) / c
+    return GroundModel((height + z0).astype(np.float32), keep, float(cfg.cell_m), float(origin), plane)

@@ -1,0 +1,154 @@
+"""Painted road markings from lidar intensity.
+
+Raw intensity depends on the laser (each beam has its own gain) and on range, so a
+fixed threshold finds almost nothing. Ground returns are normalized per laser and
+range bin with robust statistics (median and MAD): paint is what is much brighter
+than the asphalt seen by the *same* laser at the *same* range. Paint cells then
+become classes by shape:
+
+* ``ped_crossing``: dense paint over an area at least a few metres wide (stripes);
+* ``stop_line``: a short solid bar transverse to the vehicle's heading;
+* ``divider``: the remaining long thin lines (probabilistic Hough with gaps, for dashes).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import EgoFrame
+from .ground import cell_percentile
+from .io import PointCloud
+
+__all__ = ["MarkingConfig", "Markings", "normalize_intensity", "detect_markings"]
+
+
+@dataclass
+class MarkingConfig:
+    """Options of the marking detector."""
+
+    #: range bins of the per-laser normalisation, metres
+    range_bin_m: float = 5.0
+    #: a ground return this many robust sigmas above its laser/range median is paint
+    paint_sigma: float = 3.0
+    #: ... and at least this many times the median intensity
+    paint_ratio: float = 1.6
+    #: a cell is paint when this fraction of its ground returns are paint
+    cell_fraction: float = 0.34
+    #: dense-paint window (pixels) and density for crossings
+    crossing_window_px: int = 7
+    crossing_density: float = 0.3
+    crossing_min_px: int = 25
+    #: Hough segments: votes, minimum length (px), largest gap bridged (px)
+    hough_votes: int = 6
+    divider_min_px: int = 8
+    divider_gap_px: int = 10
+    #: stop lines: within this angle of the ego's lateral axis, degrees, and this long, px
+    stop_max_angle_deg: float = 20.0
+    stop_min_px: int = 5
+    stop_max_px: int = 24
+    #: fraction of a stop-line segment's pixels that must be paint (solid, not dashed)
+    stop_fill: float = 0.7
+
+
+@dataclass(frozen=True, eq=False)
+class Markings:
+    """Marking evidence on the BEV canvas: (H, W) bool layers and the line segments.
+
+    ``segments``: (K, 4) int array of x0, y0, x1, y1 in pixel columns/rows (OpenCV).
+    """
+
+    paint: np.ndarray
+    divider: np.ndarray
+    ped_crossing: np.ndarray
+    stop_line: np.ndarray
+    segments: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), int))
+
+
+def normalize_intensity(cloud: PointCloud, hgt: np.ndarray, is_ground: np.ndarray, *,
+                        cfg: MarkingConfig) -> np.ndarray:
+    """Per-point paint score: (intensity - laser/range median) / robust sigma; 0 off the ground.
+
+    Returns
+    -------
+    (N,) float32; NaN-free. Only ground returns get a non-zero score.
+    """
+    n = len(cloud)
+    score = np.zeros(n, np.float32)
+    if cloud.intensity is None or not np.any(is_ground):
+        return score
+    inten = cloud.intensity.astype(np.float64)
+    r = np.hypot(cloud.xyz[:, 0], cloud.xyz[:, 1])
+    rb = np.minimum((r / cfg.range_bin_m).astype(int), 63)
+    ring = cloud.ring.astype(int) if cloud.ring is not None else np.zeros(n, int)
+    ring = ring - ring.min()
+    group = ring * 64 + rb
+    ng = int(group.max()) + 1
+    g = np.flatnonzero(is_ground)
+    med, cnt = cell_percentile(group[g], inten[g], ng, 50.0)
+    dev = np.abs(inten[g] - med[group[g]])
+    mad, _ = cell_percentile(group[g], dev, ng, 50.0)
+    # groups with few returns borrow the laser-wide statistics
+    ring_med, ring_cnt = cell_percentile(ring[g], inten[g], int(ring.max()) + 1, 50.0)
+    few = cnt < 20
+    ring_of_group = np.arange(ng) // 64
+    med = np.where(few, ring_med[np.minimum(ring_of_group, len(ring_med) - 1)], med)
+    m = med[group[g]]
+    sigma = 1.4826 * np.nan_to_num(mad[group[g]], nan=1.0) + 0.05 * np.nan_to_num(m, nan=1.0) + 1e-3 * inten.max()
+    z = (inten[g] - m) / sigma
+    bright = inten[g] >= cfg.paint_ratio * np.nan_to_num(m, nan=np.inf)
+    score[g] = np.where(np.isfinite(z) & bright, z, np.minimum(np.nan_to_num(z), 0.0))
+    return score
+
+
+def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: MarkingConfig | None = None) -> Markings:
+    """Paint cells -> divider / crossing / stop-line layers (all (H, W) bool)."""
+    import cv2
+
+    cfg = config or MarkingConfig()
+    H, W = frame.shape
+    with np.errstate(invalid="ignore"):
+        paint_pts = np.nan_to_num(stats.paint_score, nan=0.0) >= cfg.paint_sigma
+    near_road = cv2.dilate(road.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    paint = paint_pts & near_road
+    empty = np.zeros((H, W), bool)
+    if paint.sum() < 3:
+        return Markings(paint, empty, empty.copy(), empty.copy())
+
+    k = cfg.crossing_window_px
+    density = cv2.boxFilter(paint.astype(np.float32), -1, (k, k), normalize=True)
+    ground_seen = cv2.boxFilter((stats.ground_count > 0).astype(np.float32), -1, (k, k), normalize=True)
+    dense = (density >= cfg.crossing_density * np.maximum(ground_seen, 0.3)) & (density > 0.12)
+    n_lab, lab, st, _ = cv2.connectedComponentsWithStats(dense.astype(np.uint8), connectivity=8)
+    crossing = np.zeros((H, W), bool)
+    for i in range(1, n_lab):
+        w, h, area = st[i, cv2.CC_STAT_WIDTH], st[i, cv2.CC_STAT_HEIGHT], st[i, cv2.CC_STAT_AREA]
+        if area >= cfg.crossing_min_px and min(w, h) >= 5:
+            crossing |= lab == i
+    crossing &= near_road
+
+    rest = (paint & ~crossing).astype(np.uint8) * 255
+    segs = cv2.HoughLinesP(rest, 1, np.pi / 180, cfg.hough_votes, minLineLength=cfg.stop_min_px,
+                           maxLineGap=cfg.divider_gap_px)
+    segs = np.zeros((0, 4), int) if segs is None else segs.reshape(-1, 4)
+    divider = np.zeros((H, W), np.uint8)
+    stop = np.zeros((H, W), np.uint8)
+    kept = []
+    for x0, y0, x1, y1 in segs:
+        length = float(np.hypot(x1 - x0, y1 - y0))
+        # image columns run along ego -y, rows along ego -x: lateral = along columns
+        ang_lat = np.degrees(np.arctan2(abs(y1 - y0), abs(x1 - x0)))
+        if cfg.stop_min_px <= length <= cfg.stop_max_px and ang_lat <= cfg.stop_max_angle_deg:
+            line = np.zeros((H, W), np.uint8)
+            cv2.line(line, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
+            fill = (paint & (line > 0)).sum() / max(1, (line > 0).sum())
+            if fill >= cfg.stop_fill:
+                cv2.line(stop, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
+                kept.append((x0, y0, x1, y1))
+                continue
+        if length >= cfg.divider_min_px:
+            cv2.line(divider, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
+            kept.append((x0, y0, x1, y1))
+    divider_b = divider.astype(bool) & near_road & ~crossing
+    stop_b = stop.astype(bool) & near_road & ~crossing
+    return Markings(paint, divider_b, crossing, stop_b, np.asarray(kept, int).reshape(-1, 4))
