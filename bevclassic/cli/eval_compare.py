@@ -1,0 +1,31 @@
+"""``bevclassic eval-compare RUN1 RUN2 ...``: one table over several eval runs."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def add_arguments(p):
+    p.add_argument("runs", nargs="+", help="eval run folders (each with metrics.json and config.json)")
+    p.add_argument("--split", default="overall", choices=("overall", "day", "night", "rain"))
+    p.add_argument("--out", default=None, help="write the table to this markdown file too")
+    p.add_argument("--names", default=None, help="comma-separated row names (default: folder names)")
+
+
+def run(args) -> int:
+    from ..report import compare_table, load_run
+
+    names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
+    if len(names) != len(args.runs):
+        print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
+        return 2
+    rows = []
+    for name, folder in zip(names, args.runs):
+        metrics, record = load_run(folder)
+        rows.append((name, metrics, record))
+    table = compare_table(rows, split=args.split)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(f"Split: {args.split}\n\n" + table, encoding="utf-8")
+    print(table, end="")
+    return 0

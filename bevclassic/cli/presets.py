@@ -1,0 +1,32 @@
+"""``bevclassic presets``: the named localizer configurations."""
+from __future__ import annotations
+
+import json
+
+
+def add_arguments(p):
+    p.add_argument("--json", action="store_true", help="print every preset's full config as JSON")
+    p.add_argument("--show", metavar="NAME", help="print one preset's resolved config")
+    p.add_argument("--write", metavar="DIR", help="write every preset as DIR/<name>.json (the eval/presets mirror)")
+
+
+def run(args) -> int:
+    from ..presets import DEFAULT_PRESET, DESCRIPTIONS, PRESETS, resolve, write_mirror
+
+    if args.write:
+        for p in write_mirror(args.write):
+            print(p)
+        return 0
+    if args.show:
+        label, cfg = resolve(args.show)
+        print(json.dumps(cfg, indent=2))
+        return 0
+    if args.json:
+        print(json.dumps(PRESETS, indent=2))
+        return 0
+    for name, cfg in PRESETS.items():
+        mark = " (default)" if name == DEFAULT_PRESET else ""
+        stages = f"{cfg['segmenter']['name']} -> {cfg['retriever']['name']} -> {cfg['aligner']['name']}"
+        print(f"{name:<11} {stages:<40} frames={cfg['frames']} top_k={cfg['top_k']}{mark}")
+        print(f"{'':<11} {DESCRIPTIONS[name]}")
+    return 0

@@ -1,0 +1,347 @@
+"""The localizer: segment -> (multi-frame fusion) -> retrieve -> align, on one sample.
+
+A :class:`Localizer` is built from a :class:`LocalizerConfig` (or a plain mapping,
+strictly checked: unknown keys raise :class:`~bevclassic.errors.ConfigError`). Each
+stage is picked by name from :mod:`bevclassic.registry` with its own options::
+
+    loc = Localizer({"retriever": {"name": "pyramid"}, "aligner": {"name": "correlation"},
+                     "frames": 4, "top_k": 3})
+    result = loc.localize_sample(dataset, sample)
+    result.pose, result.ok, result.reason, result.timings
+
+The coarse stage ranks the grid cells; the fine stage aligns the ``top_k`` best
+distinct candidates (3x3 blocks that do not overlap an earlier one) and keeps the
+most confident estimate. Nothing here reads a sample's ground-truth pose.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal, Mapping, Sequence
+
+from . import registry
+from .config import from_mapping, to_mapping
+from .errors import ConfigError
+from .geometry import Pose2D
+from .grid import SearchGrid
+from .raster import BEVRaster, MapRaster
+from .stages import Alignment, Candidate, Retrieval, SensorInput
+
+__all__ = ["StageConfig", "LocalizerConfig", "Localizer", "LocalizationResult", "AlignedCandidate",
+           "WindowCache"]
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One stage: its registered ``name`` and the options of its own ``Config``."""
+
+    name: str
+    options: dict = field(default_factory=dict)
+
+
+def _segmenter() -> StageConfig:
+    return StageConfig("query")
+
+
+def _retriever() -> StageConfig:
+    return StageConfig("pyramid")
+
+
+def _aligner() -> StageConfig:
+    return StageConfig("correlation")
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Everything that decides a localization result.
+
+    Attributes
+    ----------
+    segmenter, retriever, aligner : StageConfig
+        Stage name and options (see ``bevclassic plugins`` for each stage's options).
+    frames : int
+        Frames fused into the query: 1 = the current frame only; n uses the current
+        frame and the n - 1 most recent ``history`` frames (fewer if the sample has fewer).
+    fuse : {"mean", "max"}
+        How frames are fused (:func:`bevclassic.segmentation.query.accumulate_frames`).
+    top_k : int
+        Coarse candidates to align; the most confident alignment wins.
+    distinct_radius : int
+        A candidate whose cell lies within this many rows/cols of an already aligned
+        candidate is skipped (its 3x3 block was searched already); 0 aligns every one.
+    min_confidence : float
+        Decline (``ok: false``) when the winning alignment's confidence is below this.
+    """
+
+    segmenter: StageConfig = field(default_factory=_segmenter)
+    retriever: StageConfig = field(default_factory=_retriever)
+    aligner: StageConfig = field(default_factory=_aligner)
+    frames: int = 1
+    fuse: Literal["mean", "max"] = "mean"
+    top_k: int = 1
+    distinct_radius: int = 1
+    min_confidence: float = 0.0
+
+    def __post_init__(self):
+        if self.frames < 1:
+            raise ValueError(f"frames must be >= 1, got {self.frames}")
+        if self.top_k < 1:
+            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if self.distinct_radius < 0:
+            raise ValueError(f"distinct_radius must be >= 0, got {self.distinct_radius}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+
+    @classmethod
+    def from_mapping(cls, data: Mapping | None) -> "LocalizerConfig":
+        return from_mapping(cls, data or {}, where="localizer")
+
+    def to_mapping(self) -> dict:
+        return to_mapping(self)
+
+
+@dataclass(frozen=True, eq=False)
+class AlignedCandidate:
+    """A coarse candidate, its rank in the retrieval, and what the fine stage made of it."""
+
+    rank: int
+    candidate: Candidate
+    alignment: Alignment
+    seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class LocalizationResult:
+    """The answer for one sample.
+
+    Attributes
+    ----------
+    ok : bool
+        A final pose exists and was accepted.
+    pose : Pose2D or None
+        Final ego pose in the world frame (only when ``ok``).
+    reason : str
+        Why not ok (empty when ok).
+    confidence : float in [0, 1]
+        Confidence of the chosen alignment (0 when none).
+    cell : (row, col) or None
+        The coarse stage's top-1 cell (what ``predictions.jsonl`` reports as ``cell``).
+    retrieval : Retrieval
+    aligned : tuple of AlignedCandidate
+        Every aligned candidate, in rank order.
+    chosen : int or None
+        Index into ``aligned`` of the winner.
+    timings : dict of str -> float
+        Wall seconds of ``segment``, ``fuse``, ``prepare`` (0 when the window index was
+        reused), ``retrieve``, ``align`` and ``total``.
+    query : BEVRaster or None
+        The (fused) query that was localized, for pictures.
+    frames_used : int
+    """
+
+    ok: bool
+    pose: Pose2D | None
+    reason: str
+    confidence: float
+    cell: tuple[int, int] | None
+    retrieval: Retrieval
+    aligned: tuple[AlignedCandidate, ...]
+    chosen: int | None
+    timings: dict
+    query: BEVRaster | None = None
+    frames_used: int = 1
+
+    @property
+    def alignment(self) -> Alignment | None:
+        return None if self.chosen is None else self.aligned[self.chosen].alignment
+
+    @property
+    def score(self) -> float:
+        """The prediction score: chosen confidence, else the best coarse score."""
+        if self.chosen is not None:
+            return float(self.confidence)
+        best = self.retrieval.best
+        return float(best.score) if best is not None else 0.0
+
+
+class WindowCache:
+    """The retriever's index of the most recent map window, reused while samples share it.
+
+    Holds exactly one window (raster, grid, index) so memory stays at one window.
+    """
+
+    def __init__(self):
+        self.key: tuple | None = None
+        self.window: MapRaster | None = None
+        self.grid: SearchGrid | None = None
+        self.index: Any = None
+
+    def get(self, key: tuple, build) -> tuple[MapRaster, SearchGrid, Any, bool]:
+        """``(window, grid, index, reused)``; ``build()`` -> (window, grid, index) on a miss."""
+        if key == self.key:
+            return self.window, self.grid, self.index, True
+        self.key = None  # drop the old window before building the next one
+        self.window = self.grid = self.index = None
+        self.window, self.grid, self.index = build()
+        self.key = key
+        return self.window, self.grid, self.index, False
+
+
+class Localizer:
+    """Runs the configured stages on one sample at a time.
+
+    Parameters
+    ----------
+    config : LocalizerConfig or mapping
+        Unknown keys (at any level, stage options included) raise ConfigError.
+    """
+
+    def __init__(self, config: LocalizerConfig | Mapping | None = None):
+        self.config = config if isinstance(config, LocalizerConfig) else LocalizerConfig.from_mapping(config)
+        c = self.config
+        self.segmenter = _create("segmenter", c.segmenter)
+        self.retriever = _create("retriever", c.retriever)
+        self.aligner = _create("aligner", c.aligner)
+        self._cache = WindowCache()
+
+    # -- stages ---------------------------------------------------------------------------
+    def prepare(self, window: MapRaster, grid: SearchGrid) -> Any:
+        """The retriever's per-window index (build once, reuse for every sample in it)."""
+        return self.retriever.prepare(window, grid)
+
+    def fuse_history(self, current: BEVRaster, history: Sequence[tuple[BEVRaster, Pose2D]]) -> BEVRaster:
+        """Fuse the ``frames - 1`` most recent history frames (oldest first) into ``current``."""
+        from .segmentation.query import accumulate_frames
+
+        n = self.config.frames - 1
+        if n <= 0 or not history:
+            return current
+        return accumulate_frames(current, list(history)[-n:], fuse=self.config.fuse)
+
+    def localize(self, inputs: SensorInput, window: MapRaster, grid: SearchGrid, *, index: Any = None,
+                 history: Sequence[tuple[BEVRaster, Pose2D]] = ()) -> LocalizationResult:
+        """Localize one query in one map window.
+
+        Parameters
+        ----------
+        inputs : SensorInput
+            The sample's sensors / query raster for the segmenter.
+        window : MapRaster
+            The map crop covering ``grid.window``.
+        grid : SearchGrid
+        index : optional
+            ``self.prepare(window, grid)``, when already built for this window.
+        history : sequence of (BEVRaster, Pose2D)
+            Earlier BEV frames with their pose relative to now, oldest first.
+        """
+        t = {"segment": 0.0, "fuse": 0.0, "prepare": 0.0, "retrieve": 0.0, "align": 0.0}
+        t0 = time.perf_counter()
+        query = self.segmenter.segment(inputs)
+        t1 = time.perf_counter()
+        t["segment"] = t1 - t0
+        fused = self.fuse_history(query, history)
+        frames_used = 1 + (min(len(history), self.config.frames - 1) if fused is not query else 0)
+        t2 = time.perf_counter()
+        t["fuse"] = t2 - t1
+        if tuple(fused.classes) != tuple(window.classes):
+            fused = fused.with_classes(window.classes)
+        if index is None:
+            index = self.prepare(window, grid)
+            t["prepare"] = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        retrieval = self.retriever.retrieve(fused, index)
+        t4 = time.perf_counter()
+        t["retrieve"] = t4 - t3
+        cell = retrieval.best.cell if retrieval.best is not None else None
+
+        def finish(ok, pose, reason, conf, aligned, chosen):
+            t["total"] = time.perf_counter() - t0
+            return LocalizationResult(ok, pose, reason, float(conf), cell, retrieval, tuple(aligned),
+                                      chosen, t, fused, frames_used)
+
+        if not retrieval.ok or not retrieval.candidates:
+            return finish(False, None, f"retrieval: {retrieval.reason or 'no candidates'}", 0.0, [], None)
+
+        aligned: list[AlignedCandidate] = []
+        for rank, cand in enumerate(retrieval.candidates):
+            if len(aligned) >= self.config.top_k:
+                break
+            if any(SearchGrid.cells_within(cand.cell, a.candidate.cell, self.config.distinct_radius)
+                   for a in aligned) and self.config.distinct_radius > 0:
+                continue
+            ta = time.perf_counter()
+            al = self.aligner.align(fused, window, grid, cand)
+            aligned.append(AlignedCandidate(rank, cand, al, time.perf_counter() - ta))
+        t["align"] = time.perf_counter() - t4
+
+        good = [i for i, a in enumerate(aligned) if a.alignment.ok and a.alignment.pose is not None]
+        if not good:
+            reasons = "; ".join(f"#{a.rank} {a.alignment.reason or 'failed'}" for a in aligned)
+            return finish(False, None, f"alignment: {reasons}", 0.0, aligned, None)
+        chosen = max(good, key=lambda i: aligned[i].alignment.confidence)
+        best = aligned[chosen].alignment
+        if best.confidence < self.config.min_confidence:
+            return finish(False, None, f"declined: confidence {best.confidence:.3f} < min_confidence "
+                                       f"{self.config.min_confidence:.3f}", best.confidence, aligned, chosen)
+        return finish(True, best.pose, "", best.confidence, aligned, chosen)
+
+    def localize_sample(self, dataset, sample, *, reuse_window: bool = True) -> LocalizationResult:
+        """Load one sample of a :class:`~bevclassic.dataset.Dataset` and localize it.
+
+        The retriever's index is kept for the most recent window and reused by the
+        next sample with the same map and window.
+        """
+        inputs, history = load_inputs(dataset, sample, frames=self.config.frames)
+        key = (sample.map, dataset.window_bounds(sample), dataset.header.grid_cells)
+        prep = 0.0
+
+        def build():
+            nonlocal prep
+            window, grid = dataset.load_window(sample)
+            tp = time.perf_counter()
+            index = self.prepare(window, grid)
+            prep = time.perf_counter() - tp
+            return window, grid, index
+
+        if not reuse_window:
+            self._cache = WindowCache()
+        window, grid, index, _ = self._cache.get(key, build)
+        result = self.localize(inputs, window, grid, index=index, history=history)
+        result.timings["prepare"] = prep
+        result.timings["total"] += prep
+        return result
+
+
+def load_inputs(dataset, sample, *, frames: int = 1) -> tuple[SensorInput, list[tuple[BEVRaster, Pose2D]]]:
+    """The segmenter's input for a sample and the history frames ``frames`` will use."""
+    query = dataset.load_query(sample) if sample.query is not None else None
+    inputs = SensorInput(sensors=dict(sample.sensors or {}), context=dict(sample.context),
+                         root=dataset.root, query=query)
+    history: list[tuple[BEVRaster, Pose2D]] = []
+    if frames > 1 and sample.history:
+        history = dataset.load_history(sample)[-(frames - 1):]
+    return inputs, history
+
+
+def _create(kind: str, stage: StageConfig):
+    try:
+        return registry.create(kind, stage.name, stage.options)
+    except ConfigError as e:
+        if stage.name == "learned" and kind == "retriever":
+            _import_learned()
+            return registry.create(kind, stage.name, stage.options)
+        raise e
+
+
+def _import_learned() -> None:
+    """The learned retriever lives in :mod:`bevclassic.learned` (torch); importing it
+    registers it, or raises the learned package's own message when torch is absent."""
+    import importlib
+
+    try:
+        importlib.import_module("bevclassic.learned")
+    except ModuleNotFoundError as e:
+        if e.name == "bevclassic.learned":
+            raise ConfigError("retriever 'learned' needs the bevclassic.learned package, which is "
+                              "not installed in this tree") from None
+        raise

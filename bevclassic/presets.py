@@ -1,0 +1,125 @@
+"""Named localizer configurations: the one place presets are defined.
+
+``bevclassic presets`` lists them; ``eval/presets/<name>.json`` mirror them for
+users who prefer editing a file (``bevclassic presets --write eval/presets``
+regenerates the mirror). A preset is a plain mapping for
+:class:`~bevclassic.localizer.LocalizerConfig`; ``--set key=value`` overrides
+apply on top of it.
+"""
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Mapping
+
+from .config import apply_overrides
+from .errors import ConfigError
+
+__all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "write_mirror"]
+
+DEFAULT_PRESET = "fast"
+
+PRESETS: dict[str, dict] = {
+    "fast": {
+        "segmenter": {"name": "query", "options": {}},
+        "retriever": {"name": "pyramid", "options": {}},
+        "aligner": {"name": "correlation", "options": {}},
+        "frames": 1, "top_k": 1,
+    },
+    "accurate": {
+        "segmenter": {"name": "query", "options": {}},
+        "retriever": {"name": "correlation", "options": {}},
+        "aligner": {"name": "ecc", "options": {}},
+        "frames": 1, "top_k": 3,
+    },
+    "paper-orb": {
+        "segmenter": {"name": "query", "options": {}},
+        "retriever": {"name": "pyramid", "options": {}},
+        "aligner": {"name": "orb", "options": {}},
+        "frames": 1, "top_k": 1,
+    },
+    "paper-sift": {
+        "segmenter": {"name": "query", "options": {}},
+        "retriever": {"name": "pyramid", "options": {}},
+        "aligner": {"name": "sift", "options": {}},
+        "frames": 1, "top_k": 1,
+    },
+    "learned": {
+        "segmenter": {"name": "query", "options": {}},
+        "retriever": {"name": "learned", "options": {}},
+        "aligner": {"name": "correlation", "options": {}},
+        "frames": 1, "top_k": 1,
+    },
+    "lidar": {
+        "segmenter": {"name": "lidar", "options": {}},
+        "retriever": {"name": "pyramid", "options": {}},
+        "aligner": {"name": "correlation", "options": {}},
+        "frames": 1, "top_k": 3,
+    },
+    "fusion": {
+        "segmenter": {"name": "fusion", "options": {}},
+        "retriever": {"name": "pyramid", "options": {}},
+        "aligner": {"name": "correlation", "options": {}},
+        "frames": 1, "top_k": 3,
+    },
+}
+
+DESCRIPTIONS: dict[str, str] = {
+    "fast": "the default: coarse-to-fine pyramid retrieval + correlation alignment of the top cell",
+    "accurate": "exhaustive FFT retrieval + correlation/ECC refinement of the 3 best distinct cells",
+    "paper-orb": "the paper's classical baseline: ORB features + RANSAC in the 3x3 block",
+    "paper-sift": "the paper's classical baseline: SIFT features + RANSAC in the 3x3 block",
+    "learned": "learned cross-attention retriever (needs torch) + correlation alignment",
+    "lidar": "BEV built from the sample's lidar sweep, then pyramid + correlation",
+    "fusion": "camera + lidar BEV (context-aware fusion), then pyramid + correlation",
+}
+
+
+def preset(name: str) -> dict:
+    """A deep copy of preset ``name``; unknown names raise ConfigError listing the choices."""
+    if name not in PRESETS:
+        import difflib
+
+        close = difflib.get_close_matches(name, list(PRESETS), n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        raise ConfigError(f"unknown preset '{name}'{hint} (available: {', '.join(PRESETS)})")
+    return copy.deepcopy(PRESETS[name])
+
+
+def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -> tuple[str, dict]:
+    """Preset name or JSON file -> (label, mapping with ``overrides`` deep-merged).
+
+    The mapping is checked by building a :class:`~bevclassic.localizer.LocalizerConfig`,
+    so an unknown key raises here, before any work starts.
+    """
+    from .localizer import LocalizerConfig
+
+    name_or_file = name_or_file or DEFAULT_PRESET
+    path = Path(name_or_file)
+    if name_or_file.endswith(".json"):
+        if not path.is_file():
+            raise ConfigError(f"preset file not found: {path}")
+        try:
+            base = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
+        label = path.stem
+    else:
+        base = preset(name_or_file)
+        label = name_or_file
+    merged = apply_overrides(base, overrides or {})
+    cfg = LocalizerConfig.from_mapping(merged)
+    return label, cfg.to_mapping()
+
+
+def write_mirror(folder: str | Path) -> list[Path]:
+    """Write every preset as ``folder/<name>.json`` (the user-facing mirror)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, cfg in PRESETS.items():
+        p = folder / f"{name}.json"
+        p.write_text(json.dumps(cfg, indent=2) + "\n", encoding="utf-8")
+        out.append(p)
+    return out

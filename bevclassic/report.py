@@ -1,0 +1,138 @@
+"""report.md for an eval run and the multi-run comparison table (``eval-compare``).
+
+The tables follow the paper's: coarse accuracy (top-1x1, top-3x3); absolute and
+scaled recall (Recall@1/2/5/10 m; scaled = thresholds x 200/30); heading recall
+(1/3/5 deg); per context (day, night, rain, overall). The paper's published
+numbers (nuScenes val, learned BEV + learned retrieval) sit beside ours where the
+paper gives them; '-' where it does not.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Mapping, Sequence
+
+__all__ = ["PAPER", "write_report", "render_report", "compare_table", "load_run"]
+
+#: BEVMapMatch (Sural & Rajkumar), nuScenes val; strings because some are ranges.
+PAPER: dict[str, str] = {
+    "top1x1": "46.7%", "top3x3": "86.4%",
+    "top1x1_gt": "50.9%", "top3x3_gt": "89.9%",
+    "recall_1": "38.5-39.8%", "recall_2": "52-54%",
+}
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+def _num(v, unit="") -> str:
+    return "-" if v is None else f"{v:.2f}{unit}"
+
+
+def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str,
+                  pictures: Sequence[str] = ()) -> str:
+    """The markdown text of report.md."""
+    o = metrics["splits"]["overall"]
+    lines = [f"# Evaluation: preset `{label}`", "",
+             f"- dataset: `{dataset}`",
+             f"- samples scored: {metrics['n_samples']} (predicted {metrics['n_predicted']}, "
+             f"localized ok {o['n_ok']})",
+             f"- stages: segmenter `{config['segmenter']['name']}`, retriever `{config['retriever']['name']}`, "
+             f"aligner `{config['aligner']['name']}`; frames {config['frames']}, top_k {config['top_k']}",
+             "- resolved config: `config.json`; every sample: `predictions.jsonl`; numbers: `metrics.json`",
+             "- paper = BEVMapMatch on nuScenes val (learned BEV + learned retrieval); "
+             "ours is this run's dataset, so the comparison is indicative only.", ""]
+    lines += ["## Coarse localization (grid cells)", "",
+              "| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
+              f"| top-1x1 | {_pct(o['top1x1'])} | {PAPER['top1x1']} | {PAPER['top1x1_gt']} |",
+              f"| top-3x3 | {_pct(o['top3x3'])} | {PAPER['top3x3']} | {PAPER['top3x3_gt']} |", ""]
+    lines += ["## Position recall", "",
+              "| d (m) | Recall@d | paper | scaled d x 200/30 (m) | scaled recall |",
+              "|---|---|---|---|---|"]
+    scale = metrics["thresholds"]["scale"]
+    for k, v in o["recall_m"].items():
+        paper = PAPER.get(f"recall_{k}", "-")
+        lines.append(f"| {k} | {_pct(v)} | {paper} | {float(k) * scale:.1f} | {_pct(o['scaled_recall_m'][k])} |")
+    lines += ["", f"Median position error over localized samples: {_num(o['median_error_m'], ' m')}; "
+              f"median heading error: {_num(o['median_yaw_error_deg'], ' deg')}.", ""]
+    lines += ["## Heading recall", "", "| a (deg) | recall |", "|---|---|"]
+    for k, v in o["heading_recall_deg"].items():
+        lines.append(f"| {k} | {_pct(v)} |")
+    lines += ["", "## Per context", "",
+              "| split | n | top-1x1 | top-3x3 | R@1 m | R@2 m | R@5 m | R@10 m | heading@5 deg | median err |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for name in ("day", "night", "rain", "overall"):
+        s = metrics["splits"][name]
+        if not s["n"]:
+            lines.append(f"| {name} | 0 | - | - | - | - | - | - | - | - |")
+            continue
+        r = s["recall_m"]
+        lines.append(f"| {name} | {s['n']} | {_pct(s['top1x1'])} | {_pct(s['top3x3'])} | {_pct(r['1'])} | "
+                     f"{_pct(r['2'])} | {_pct(r['5'])} | {_pct(r['10'])} | "
+                     f"{_pct(s['heading_recall_deg']['5'])} | {_num(s['median_error_m'], ' m')} |")
+    t = metrics.get("timing") or {}
+    if t:
+        lines += ["", "## Time", "",
+                  f"- mean wall time per sample {1000 * t['mean_time_s']:.0f} ms "
+                  f"(median {1000 * t['median_time_s']:.0f} ms); CPU "
+                  + ("-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f} ms") + " per sample",
+                  "- per stage (mean wall ms): " + ", ".join(f"{k} {v:.0f}" for k, v in
+                                                             (t.get("stage_mean_ms") or {}).items())]
+        lc = t.get("last_call")
+        if lc:
+            lines.append(f"- last call: {lc['samples']} samples in {lc['wall_s']:.1f} s with "
+                         f"{lc['workers']} worker(s) (shared machine: wall times are noisy)")
+    if metrics.get("failures"):
+        lines += ["", "## Not localized (ok: false)", "", "| reason | samples |", "|---|---|"]
+        lines += [f"| {k} | {v} |" for k, v in sorted(metrics["failures"].items())]
+    if pictures:
+        lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in pictures]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(path: str | Path, metrics: Mapping, *, config: Mapping, label: str, dataset: str,
+                 pictures: Sequence[str] = ()) -> Path:
+    path = Path(path)
+    path.write_text(render_report(metrics, config=config, label=label, dataset=dataset,
+                                  pictures=pictures), encoding="utf-8")
+    return path
+
+
+def load_run(folder: str | Path) -> tuple[dict, dict]:
+    """(metrics, config record) of a run folder; errors name the missing file."""
+    from .errors import InputError
+
+    folder = Path(folder)
+    out = []
+    for name in ("metrics.json", "config.json"):
+        p = folder / name
+        if not p.is_file():
+            raise InputError(f"not an eval run folder: {name} not found", file=p)
+        try:
+            out.append(json.loads(p.read_text(encoding="utf-8")))
+        except json.JSONDecodeError as e:
+            raise InputError(f"malformed JSON ({e.msg})", file=p, line=e.lineno) from None
+    return out[0], out[1]
+
+
+def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overall") -> str:
+    """One markdown table over several runs: (name, metrics, config record) each.
+
+    Columns: the run, its preset and frames, then every headline metric of ``split``.
+    """
+    head = ("| run | preset | frames | n | top-1x1 | top-3x3 | R@1 m | R@2 m | R@5 m | R@10 m | "
+            "scaled R@1 (6.7 m) | scaled R@2 (13.3 m) | heading@1 | heading@3 | heading@5 | median err | "
+            "CPU ms/query |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, m, rec in runs:
+        s = m["splits"][split]
+        loc = rec.get("localizer", {})
+        r, sr, h = s["recall_m"], s["scaled_recall_m"], s["heading_recall_deg"]
+        cpu = (m.get("timing") or {}).get("mean_cpu_ms")
+        lines.append(
+            f"| {name} | {rec.get('preset', '-')} | {loc.get('frames', '-')} | {s['n']} | {_pct(s['top1x1'])} | "
+            f"{_pct(s['top3x3'])} | {_pct(r['1'])} | {_pct(r['2'])} | {_pct(r['5'])} | {_pct(r['10'])} | "
+            f"{_pct(sr['1'])} | {_pct(sr['2'])} | {_pct(h['1'])} | {_pct(h['3'])} | {_pct(h['5'])} | "
+            f"{_num(s['median_error_m'], ' m')} | {'-' if cpu is None else f'{cpu:.0f}'} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,131 @@
+"""metrics.json equals an independent scorer written from the format document alone.
+
+The scorer below reads only samples.jsonl, predictions.jsonl, dataset.json and the
+map sidecars with the json module and plain Python; it shares no code with
+bevclassic.metrics.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from test_pipeline import TEST_CONFIG, make_planted_dataset
+
+
+def independent_scores(dataset: Path, predictions: Path) -> dict:
+    header = json.loads((dataset / "dataset.json").read_text())
+    n_cells = header.get("grid_cells", 10)
+    preds = {}
+    for line in predictions.read_text().splitlines():
+        if line.strip():
+            p = json.loads(line)
+            preds[p["id"]] = p
+    rows = []
+    for line in (dataset / "samples.jsonl").read_text().splitlines():
+        if not line.strip():
+            continue
+        s = json.loads(line)
+        if "pose" not in s:
+            continue
+        window = s.get("window")
+        if window is None:
+            side = json.loads((dataset / s["map"]).with_suffix(".json").read_text())
+            window = side["bounds"]
+        x0, y0, x1, y1 = window
+        tx, ty, tyaw = s["pose"]["x"], s["pose"]["y"], s["pose"]["yaw"]
+        # grid: row 0 at the north edge, column 0 at the west edge; far edges -> last cell
+        col = min(n_cells - 1, int((tx - x0) // ((x1 - x0) / n_cells)))
+        row = min(n_cells - 1, int((y1 - ty) // ((y1 - y0) / n_cells)))
+        p = preds.get(s["id"])
+        cell = p.get("cell") if p else None
+        top1 = cell is not None and cell[0] == row and cell[1] == col
+        top3 = cell is not None and abs(cell[0] - row) <= 1 and abs(cell[1] - col) <= 1
+        good = p is not None and p.get("ok", "pose" in p) is True and p.get("pose") is not None
+        err = yaw_deg = float("inf")
+        if good:
+            err = math.sqrt((p["pose"]["x"] - tx) ** 2 + (p["pose"]["y"] - ty) ** 2)
+            d = (p["pose"]["yaw"] - tyaw + math.pi) % (2 * math.pi) - math.pi
+            yaw_deg = abs(d) * 180.0 / math.pi
+        ctx = s.get("context", {})
+        rows.append({"night": ctx.get("night", False), "rain": ctx.get("rain", False), "top1": top1,
+                     "top3": top3, "err": err, "yaw": yaw_deg})
+    splits = {"overall": rows, "day": [r for r in rows if not r["night"]],
+              "night": [r for r in rows if r["night"]], "rain": [r for r in rows if r["rain"]]}
+    out = {}
+    for name, rs in splits.items():
+        n = len(rs)
+        f = (lambda k: k / n if n else None)
+        out[name] = {
+            "n": n,
+            "top1x1": f(sum(r["top1"] for r in rs)),
+            "top3x3": f(sum(r["top3"] for r in rs)),
+            "recall_m": {str(d): f(sum(r["err"] <= d for r in rs)) for d in (1, 2, 5, 10)},
+            "scaled_recall_m": {str(d): f(sum(r["err"] <= d * 200 / 30 for r in rs)) for d in (1, 2, 5, 10)},
+            "heading_recall_deg": {str(a): f(sum(r["yaw"] <= a for r in rs)) for a in (1, 3, 5)},
+        }
+    return out
+
+
+def test_metrics_json_matches_an_independent_scorer(tmp_path):
+    from bevclassic.evaluate import evaluate
+
+    ds = tmp_path / "ds"
+    make_planted_dataset(ds, n=24, seed=7)
+    out = tmp_path / "run"
+    evaluate(ds, out, TEST_CONFIG, label="test", plots=False)
+    ours = json.loads((out / "metrics.json").read_text())["splits"]
+    theirs = independent_scores(ds, out / "predictions.jsonl")
+    for split, t in theirs.items():
+        o = ours[split]
+        assert o["n"] == t["n"], split
+        for key in ("top1x1", "top3x3"):
+            assert o[key] == t[key], (split, key)
+        for key in ("recall_m", "scaled_recall_m", "heading_recall_deg"):
+            assert o[key] == t[key], (split, key)
+    # the planted outcomes make the numbers non-trivial: neither all hits nor all misses
+    o = ours["overall"]
+    assert 0 < o["top1x1"] < o["top3x3"] < 1
+    assert 0 < o["recall_m"]["1"] < o["recall_m"]["2"] < o["recall_m"]["10"] < 1
+    assert 0 < o["heading_recall_deg"]["1"] < o["heading_recall_deg"]["5"] < 1
+    assert ours["night"]["n"] + ours["day"]["n"] == o["n"] == 24
+
+
+def test_rescoring_from_files_gives_metrics_json(tmp_path):
+    from bevclassic.evaluate import evaluate
+    from bevclassic.metrics import score_files
+
+    ds = tmp_path / "ds"
+    make_planted_dataset(ds, n=8, seed=2)
+    evaluate(ds, tmp_path / "run", TEST_CONFIG, plots=False)
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    again = score_files(ds, tmp_path / "run" / "predictions.jsonl")
+    assert again["splits"] == saved["splits"]
+
+
+def test_missing_prediction_counts_as_a_miss(tmp_path):
+    from bevclassic.dataset import Dataset
+    from bevclassic.metrics import score
+
+    ds = tmp_path / "ds"
+    make_planted_dataset(ds, n=4, seed=3)
+    m, per = score(Dataset(ds), {})
+    o = m["splits"]["overall"]
+    assert o["n"] == 4 and o["top3x3"] == 0.0 and o["recall_m"]["10"] == 0.0 and o["median_error_m"] is None
+    assert m["n_predicted"] == 0
+
+
+def test_truth_on_the_far_edge_belongs_to_the_last_cell(tmp_path):
+    from bevclassic.dataset import Dataset, Prediction
+    from bevclassic.metrics import score
+
+    ds = tmp_path / "ds"
+    make_planted_dataset(ds, n=4, seed=4)
+    d = Dataset(ds)
+    s = d["s003"]  # planted on the window's east edge
+    assert s.pose.x == pytest.approx(s.window[2])
+    row = int((s.window[3] - s.pose.y) // 50.0)
+    m, _ = score(d, {"s003": Prediction("s003", (row, 9), s.pose)}, ids=["s003"])
+    assert m["splits"]["overall"]["top1x1"] == 1.0 and m["splits"]["overall"]["recall_m"]["1"] == 1.0
