@@ -1,0 +1,219 @@
+"""Write a synthetic-town dataset in format v1.
+
+One dataset holds one town map (``maps/town.png``) and ``samples`` samples. Sample
+``i`` draws everything from :func:`bevclassic.protocol.sample_rng` ``(seed, i)``
+streams, so it is identical whatever the number of samples:
+
+* ``pose``: :func:`~bevclassic.synth.poses.sample_drive_pose` (on a road, heading
+  along it), kept at least ``query_m / 2`` metres inside the map is NOT required:
+  queries that reach past the map edge are marked unknown there;
+* ``window``: :func:`~bevclassic.protocol.perturbed_window` (paper protocol: truth
+  uniform within +-200 m of the window centre, shifted to lie inside the map);
+* ``context``: ``night`` with probability 0.2 and ``rain`` with probability 0.2,
+  independently; they make the corruption harder (see
+  :func:`~bevclassic.synth.corrupt.for_context`);
+* ``query`` + ``query_valid``: the ground truth rendered from the map at the pose
+  (200 x 200 px at 0.5 m/px), corrupted at ``level``;
+* ``history`` (``frames > 1``): the ``frames - 1`` earlier frames
+  ``step_m`` = 5 m apart along the road (:func:`~bevclassic.synth.poses.trajectory_back`),
+  oldest first, each corrupted independently, with odometry ``rel_pose`` drifted by
+  :class:`~bevclassic.synth.poses.OdometryNoise` (1.5 % of distance per axis and
+  0.2 deg per step);
+* ``sensors`` (optional): ``"lidar"`` calls ``bevclassic.lidar.simulate_sweep`` and
+  stores ``sensors/<id>_lidar.bin`` (``kitti_bin``: float32 x, y, z, intensity, ego
+  frame); ``"camera"`` calls ``bevclassic.camera.simulate.simulate_cameras`` (see
+  :func:`_camera_entries` for the expected return value) and stores JPEGs.
+
+A ``synth.json`` next to ``dataset.json`` records the generator settings, so any
+dataset can be regenerated exactly.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..dataset import DatasetWriter, HistoryFrame, Sample
+from ..errors import MissingExtraError
+from ..geometry import EgoFrame, Pose2D
+from ..protocol import perturbed_window, sample_rng
+from ..raster import CLASSES, render_query
+from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context
+from .poses import OdometryNoise, odometry_rel_poses, sample_drive_pose, trajectory_back
+from .town import STYLES, Town, make_town
+
+__all__ = ["write_dataset", "SynthSummary", "NIGHT_PROB", "RAIN_PROB", "SENSORS"]
+
+NIGHT_PROB = 0.2
+RAIN_PROB = 0.2
+SENSORS = ("lidar", "camera")
+
+# sub-streams of sample_rng(seed, i, stream=...)
+_POSE, _CORRUPT, _HISTORY, _SENSOR = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class SynthSummary:
+    """What :func:`write_dataset` wrote."""
+
+    root: Path
+    samples: int
+    map: str
+    level: str
+    frames: int
+    night: int
+    rain: int
+    town: Town
+
+
+def _lidar_hook():
+    try:
+        from ..lidar import simulate_sweep
+    except (ImportError, AttributeError) as e:
+        raise MissingExtraError("sensors=('lidar',) needs bevclassic.lidar.simulate_sweep, which could not "
+                                f"be imported ({e})") from e
+    return simulate_sweep
+
+
+def _camera_hook():
+    try:
+        from ..camera.simulate import simulate_cameras
+    except (ImportError, AttributeError) as e:
+        raise MissingExtraError("sensors=('camera',) needs bevclassic.camera.simulate.simulate_cameras, "
+                                f"which could not be imported ({e})") from e
+    return simulate_cameras
+
+
+def _camera_entries(out: Path, sid: str, shots) -> list[dict]:
+    """Store simulated camera images; ``shots`` is an iterable of objects with ``name``
+    (str), ``image`` ((H, W, 3) uint8 RGB), ``K`` (3, 3) and ``T_ego_cam`` (4, 4)."""
+    import cv2
+
+    entries = []
+    for shot in shots:
+        rel = f"sensors/{sid}_{shot.name}.jpg"
+        (out / "sensors").mkdir(parents=True, exist_ok=True)
+        img = np.ascontiguousarray(np.asarray(shot.image)[..., ::-1])
+        if not cv2.imwrite(str(out / rel), img, [cv2.IMWRITE_JPEG_QUALITY, 92]):
+            raise OSError(f"could not write {out / rel}")
+        entries.append({"name": str(shot.name), "image": rel, "K": np.asarray(shot.K, float).tolist(),
+                        "T_ego_cam": np.asarray(shot.T_ego_cam, float).tolist()})
+    return entries
+
+
+def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 1,
+                  sensors: Sequence[str] = (), town_size_m: float = 1000.0, window_m: float = 500.0,
+                  style: str = "organic", query_m: float = 100.0, resolution: float = 0.5,
+                  step_m: float = 5.0, overwrite: bool = False, town: Town | None = None,
+                  progress: Callable[[int], None] | None = None) -> SynthSummary:
+    """Write a synthetic dataset in format v1 (see the module docstring).
+
+    Parameters
+    ----------
+    out : path
+        Dataset folder (created).
+    seed : int
+        Town and sample seed.
+    samples : int
+        Number of samples (>= 1).
+    level : {"clean", "noisy", "hard"} or CorruptionLevel
+        Perception corruption of the queries.
+    frames : int
+        Frames per sample: 1 = no history, K > 1 = K - 1 history frames.
+    sensors : sequence of {"lidar", "camera"}
+        Also simulate raw sensor data (needs those modules).
+    town_size_m, style : town size and style (:func:`~bevclassic.synth.make_town`).
+    window_m : float
+        Search window edge (paper: 500 m); grid of 10 x 10 cells.
+    query_m, resolution : query extent (metres) and metres per pixel of map and queries.
+    step_m : float
+        Distance between history frames, metres.
+    overwrite : bool
+        Replace an existing dataset in ``out``.
+    town : Town, optional
+        Use this town instead of ``make_town(seed, ...)``.
+    progress : callable, optional
+        Called with 1 after each sample (e.g. ``tqdm.update``).
+
+    Returns
+    -------
+    SynthSummary
+    """
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"frames must be a positive integer, got {frames!r}")
+    lv = level if isinstance(level, CorruptionLevel) else LEVELS.get(level)
+    if lv is None:
+        raise ValueError(f"unknown level {level!r}; choose one of {sorted(LEVELS)}")
+    sensors = tuple(sensors)
+    bad = [s for s in sensors if s not in SENSORS]
+    if bad:
+        raise ValueError(f"unknown sensors {bad}; choose from {list(SENSORS)}")
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {STYLES}, got {style!r}")
+    lidar = _lidar_hook() if "lidar" in sensors else None
+    camera = _camera_hook() if "camera" in sensors else None
+    out = Path(out)
+    town = town if town is not None else make_town(seed, size_m=town_size_m, resolution=resolution, style=style)
+    qframe = EgoFrame.square(query_m, resolution)
+    odo = OdometryNoise()
+    n_night = n_rain = 0
+    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
+        map_rel = w.add_map("town", town.map)
+        (out / "synth.json").write_text(json.dumps({
+            "generator": "bevclassic.synth.write_dataset", "seed": seed, "samples": samples,
+            "level": asdict(lv), "frames": frames, "sensors": list(sensors), "town_size_m": town_size_m,
+            "window_m": window_m, "style": style, "query_m": query_m, "resolution": resolution,
+            "step_m": step_m, "night_prob": NIGHT_PROB, "rain_prob": RAIN_PROB,
+            "odometry": asdict(odo)}, indent=2, default=str) + "\n")
+        for i in range(samples):
+            sid = f"synth{seed}_{i:05d}"
+            rng = sample_rng(seed, i, stream=_POSE)
+            pose = sample_drive_pose(town, rng)
+            window = perturbed_window(pose.xy, rng, map_bounds=town.bounds, window_m=window_m,
+                                      resolution=resolution)
+            night = bool(rng.random() < NIGHT_PROB)
+            rain = bool(rng.random() < RAIN_PROB)
+            n_night += night
+            n_rain += rain
+            ctx_level = for_context(lv, night=night, rain=rain)
+            crng = sample_rng(seed, i, stream=_CORRUPT)
+            q = corrupt(render_query(town.map, pose, qframe), ctx_level, crng)
+            qrel, qvrel = w.write_query(sid, q, write_valid=True)
+            history = []
+            if frames > 1:
+                hrng = sample_rng(seed, i, stream=_HISTORY)
+                earlier = trajectory_back(town, pose, frames - 1, step_m, hrng)
+                rel = odometry_rel_poses(pose, earlier, hrng, odo)
+                for j, (p, rp) in enumerate(zip(earlier, rel)):
+                    hq = corrupt(render_query(town.map, p, qframe), ctx_level, crng)
+                    hrel, hvrel = w.write_query(f"{sid}_h{j}", hq, write_valid=True)
+                    history.append(HistoryFrame(hrel, rp, hvrel))
+            sensor_entry = None
+            if sensors:
+                srng = sample_rng(seed, i, stream=_SENSOR)
+                sensor_entry = {}
+                if lidar is not None:
+                    cloud = lidar(town, pose, rain=rain, rng=srng)
+                    rel_l = f"sensors/{sid}_lidar.bin"
+                    (out / "sensors").mkdir(parents=True, exist_ok=True)
+                    inten = cloud.intensity if cloud.intensity is not None else np.zeros(len(cloud.xyz))
+                    arr = np.concatenate([np.asarray(cloud.xyz, np.float32),
+                                          np.asarray(inten, np.float32)[:, None]], 1)
+                    arr.astype("<f4").tofile(out / rel_l)
+                    sensor_entry.update({"lidar": rel_l, "lidar_format": "kitti_bin",
+                                         "T_ego_lidar": np.eye(4).tolist()})
+                if camera is not None:
+                    shots = camera(town, pose, night=night, rain=rain, rng=srng)
+                    sensor_entry["cameras"] = _camera_entries(out, sid, shots)
+            w.add_sample(Sample(id=sid, map=map_rel, window=window, pose=pose, query=qrel,
+                                query_resolution_m=resolution, history=tuple(history),
+                                context={"night": night, "rain": rain}, sensors=sensor_entry,
+                                query_valid=qvrel))
+            if progress is not None:
+                progress(1)
+    return SynthSummary(out, samples, map_rel, lv.name, frames, n_night, n_rain, town)
