@@ -2,8 +2,12 @@
 and resolution.
 
 * Areas are filled with ``cv2.fillPoly`` in fixed point (``shift`` fractional bits), so
-  vertices keep sub-pixel positions: a pixel is set when its centre lies inside the
-  polygon (holes included: one polygon's rings are filled together, even-odd).
+  vertices keep sub-pixel positions. ``fillPoly`` also sets every pixel its outline
+  touches, which grows a polygon by half a pixel on every side; each polygon is therefore
+  first shrunk by half a pixel (``buffer(-res/2)``), so a pixel ends up set when its
+  centre lies inside the true polygon (holes likewise). A polygon thinner than one pixel
+  would vanish when shrunk and is filled unshrunk instead: nothing in the map is lost.
+  One polygon's rings are filled together (even-odd), so holes stay empty.
 * Lines are drawn at their physical width: a line wider than one pixel is buffered
   into a polygon (flat caps) and filled; every line is also traced one pixel wide, so no
   marking is ever thinner than one pixel or broken into dots. Dashes are cut along the
@@ -81,6 +85,16 @@ def _to_cv(frame: MapFrame, coords) -> np.ndarray:
     return np.round(uv * (1 << _SHIFT)).astype(np.int32)
 
 
+def _fill_exact(mask: np.ndarray, frame: MapFrame, geom) -> None:
+    """Fill so that exactly the pixels whose centres are inside ``geom`` are set."""
+    half = frame.resolution / 2
+    for poly in getattr(geom, "geoms", [geom]):
+        if poly.is_empty or poly.geom_type not in ("Polygon", "MultiPolygon"):
+            continue
+        inner = poly.buffer(-half, join_style="mitre", mitre_limit=10.0)
+        _fill(mask, frame, poly if inner.is_empty else inner)
+
+
 def _fill(mask: np.ndarray, frame: MapFrame, geom) -> None:
     import cv2
 
@@ -137,7 +151,7 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
         if isinstance(f, AreaFeature):
             g = shapely.clip_by_rect(f.geometry, *clip)
             if not g.is_empty:
-                _fill(mask, frame, g)
+                _fill_exact(mask, frame, g)
             continue
         line = _line_geometry(vmap, f)
         # clip with room for the half width so buffered ends are not cut square at the edge
@@ -146,7 +160,8 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
         if g.is_empty:
             continue
         if f.width_m > res:
-            _fill(mask, frame, g.buffer(f.width_m / 2, cap_style="flat", join_style="mitre",
+            # fillPoly adds half a pixel per side: buffer by (width - 1 px) / 2
+            _fill(mask, frame, g.buffer((f.width_m - res) / 2, cap_style="flat", join_style="mitre",
                                         mitre_limit=2.0))
         _trace(mask, frame, g)
     layers = np.stack([masks[c].astype(bool) for c in classes]) if classes else np.zeros((0, h, w), bool)

@@ -1,0 +1,247 @@
+"""Vector-map model, readers and rasterizer on small hand-made maps with known answers."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bevclassic.errors import InputError
+from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
+from bevclassic.raster import CLASSES
+from bevclassic.vector import (VectorMap, make_area, make_line, map_frame_for, rasterize,
+                               read_vector_map, render_vector_query)
+from bevclassic.vector.lanelet2 import LocalTangentPlane
+
+
+# --- model ------------------------------------------------------------------------------
+def test_self_intersecting_polygon_is_repaired_and_reported():
+    bowtie = [(0, 0), (10, 10), (10, 0), (0, 10)]
+    repairs: list[str] = []
+    f = make_area(bowtie, id="poly-7", cls="drivable_area", repairs=repairs)
+    assert f is not None and f.geometry.is_valid
+    assert f.geometry.area == pytest.approx(50.0)  # two triangles of 25 m^2
+    assert len(repairs) == 1 and "poly-7" in repairs[0] and "Self-intersection" in repairs[0]
+    with pytest.raises(InputError, match="poly-7.*invalid polygon"):
+        make_area(bowtie, id="poly-7", cls="drivable_area")
+
+
+def test_degenerate_inputs_name_the_element():
+    with pytest.raises(InputError, match="key 'a1'.*fewer than 3"):
+        make_area([(0, 0), (1, 1), (0, 0)], id="a1", cls="walkway", source="m.json")
+    with pytest.raises(InputError, match="l1.*NaN"):
+        make_line([(0, 0), (float("nan"), 1)], id="l1", cls="divider")
+    with pytest.raises(InputError, match="empty map"):
+        VectorMap((), source="m.json")
+
+
+# --- rasterizer ---------------------------------------------------------------------------
+def _square_map(x0, y0, x1, y1, cls="drivable_area", holes=()):
+    return VectorMap((make_area([(x0, y0), (x1, y0), (x1, y1), (x0, y1)], holes, id="sq", cls=cls),))
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.3, 0.6])
+def test_polygon_fill_is_subpixel_accurate(offset):
+    # a 5 m x 3 m box at 1 m/px: exactly the pixels whose centres are inside are set
+    vm = _square_map(2 + offset, 2, 7 + offset, 5)
+    r = rasterize(vm, MapFrame((0, 0, 10, 10), 1.0))
+    lay = r.layer("drivable_area")
+    cols = np.flatnonzero(lay.any(0))
+    centres = np.arange(10) + 0.5
+    expect = np.flatnonzero((centres > 2 + offset) & (centres < 7 + offset))
+    assert list(cols) == list(expect)
+    assert lay.sum() == 15
+
+
+def test_holes_stay_empty_and_windows_agree():
+    vm = _square_map(0, 0, 40, 40, holes=[[(10, 10), (30, 10), (30, 30), (10, 30)]])
+    full = rasterize(vm, MapFrame((0, 0, 40, 40), 0.5))
+    lay = full.layer("drivable_area")
+    assert lay.sum() == 80 * 80 - 40 * 40
+    assert not lay[30:50, 30:50].any()
+    win = rasterize(vm, MapFrame((5, 5, 25, 25), 0.5))
+    assert np.array_equal(win.layers, full.crop((5, 5, 25, 25)).layers)
+
+
+def test_lines_have_physical_width_but_at_least_one_pixel():
+    thin = VectorMap((make_line([(1, 10), (19, 10)], id="d", cls="divider", width_m=0.15),))
+    lay = rasterize(thin, MapFrame((0, 0, 20, 20), 0.5)).layer("divider")
+    assert lay.any(0).sum() >= 35 and lay.sum(0).max() == 1        # 1 px wide, unbroken
+    wide = VectorMap((make_line([(1, 10), (19, 10)], id="s", cls="stop_line", width_m=3.0),))
+    lay = rasterize(wide, MapFrame((0, 0, 20, 20), 0.5)).layer("stop_line")
+    assert lay[:, 20].sum() in (6, 7)                              # 3 m at 0.5 m/px
+    diag = VectorMap((make_line([(1, 1), (19, 17)], id="g", cls="divider", width_m=0.05),))
+    lay = rasterize(diag, MapFrame((0, 0, 20, 20), 0.5)).layer("divider")
+    from scipy import ndimage
+    assert ndimage.label(lay, structure=np.ones((3, 3)))[1] == 1   # connected
+
+
+def test_dashed_lines_have_gaps_with_the_pattern():
+    vm = VectorMap((make_line([(0, 5), (60, 5)], id="d", cls="divider", width_m=0.15, dash_m=(3.0, 6.0)),))
+    lay = rasterize(vm, MapFrame((0, 0, 60, 10), 0.5)).layer("divider")
+    on = lay.any(0)
+    assert 0.25 < on.mean() < 0.45                                  # 3 of every 9 m
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0])))[::2]
+    assert len(runs) == 7 and all(5 <= n <= 7 for n in runs)
+
+
+def test_map_frame_for_snaps_to_the_pixel_grid_and_min_size():
+    f = map_frame_for((10.2, 3.1, 20.7, 9.9), 0.5)
+    assert f.bounds == (10.0, 3.0, 21.0, 10.0)
+    g = map_frame_for((0, 0, 100, 390), 0.5, min_size_m=500)
+    assert g.bounds[2] - g.bounds[0] == 500 and g.bounds[3] - g.bounds[1] == 500
+
+
+def test_vector_query_matches_the_pose():
+    # a 4 m wide road along x; an ego heading along +y sees it running left-right
+    vm = VectorMap((make_area([(-60, -2), (60, -2), (60, 2), (-60, 2)], id="r", cls="drivable_area"),))
+    q = render_vector_query(vm, Pose2D(0, 0, math.pi / 2), EgoFrame.square(20, 0.5))
+    lay = q.layer("drivable_area") > 0.5
+    assert lay.any(0).all() and lay.any(1).sum() == 8             # horizontal band 8 px tall
+    assert q.valid[lay].all() and not q.valid.all()               # beyond the map: unknown
+
+
+# --- readers ------------------------------------------------------------------------------
+def _nuscenes_json(tmp_path, **edit):
+    nodes = [{"token": f"n{i}", "x": x, "y": y} for i, (x, y) in enumerate(
+        [(0, 0), (100, 0), (100, 50), (0, 50), (40, 20), (60, 20), (60, 30), (40, 30),
+         (10, 5), (20, 5), (20, 45), (10, 45)])]
+    d = {"version": "1.3", "node": nodes,
+         "polygon": [{"token": "p0", "exterior_node_tokens": ["n0", "n1", "n2", "n3"],
+                      "holes": [{"node_tokens": ["n4", "n5", "n6", "n7"]}]},
+                     {"token": "p1", "exterior_node_tokens": ["n8", "n9", "n10", "n11"], "holes": []}],
+         "line": [{"token": "l0", "node_tokens": ["n0", "n2"]}],
+         "drivable_area": [{"token": "da0", "polygon_tokens": ["p0"]}],
+         "ped_crossing": [{"token": "pc0", "polygon_token": "p1"}],
+         "lane_divider": [{"token": "ld0", "line_token": "l0"}]}
+    d.update(edit)
+    p = tmp_path / "singapore-test.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+def test_nuscenes_reader_layers_and_holes(tmp_path):
+    vm = read_vector_map(_nuscenes_json(tmp_path), "nuscenes")
+    assert vm.count()["drivable_area"] == 1 and vm.count()["ped_crossing"] == 1 and vm.count()["divider"] == 1
+    r = rasterize(vm, MapFrame((0, 0, 100, 50), 1.0))
+    assert r.layer("drivable_area").sum() == 5000 - 200
+    assert not r.layer("drivable_area")[25, 50]                    # inside the hole
+    div = r.layer("divider")
+    assert div[48:, :2].any() and div[:2, 98:].any() and div.sum() < 200   # corner to corner
+
+
+def test_nuscenes_reader_errors_name_file_and_element(tmp_path):
+    p = _nuscenes_json(tmp_path, polygon=[{"token": "p0", "exterior_node_tokens": ["n0", "n1", "zz"]}])
+    with pytest.raises(InputError, match=r"singapore-test.json.*polygon\(p0\).*node 'zz' does not exist"):
+        read_vector_map(p, "nuscenes")
+    p = _nuscenes_json(tmp_path, walkway=[])
+    with pytest.raises(InputError, match="key 'walkway'.*present but empty"):
+        read_vector_map(p, "nuscenes")
+    p.write_text('{"node": [1, 2,,]}')
+    with pytest.raises(InputError, match="singapore-test.json:1.*malformed JSON"):
+        read_vector_map(p, "nuscenes")
+
+
+def test_geojson_layers_by_property_and_bare_multipolygon(tmp_path):
+    ring = [[0, 0], [20, 0], [20, 20], [0, 20], [0, 0]]
+    hole = [[5, 5], [15, 5], [15, 15], [5, 15], [5, 5]]
+    fc = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "walkway"}, "geometry": {"type": "MultiPolygon",
+                                                                            "coordinates": [[ring, hole]]}},
+        {"type": "Feature", "properties": {"layer": "lane_divider", "dashed": True},
+         "geometry": {"type": "LineString", "coordinates": [[0, 10], [20, 10]]}},
+        {"type": "Feature", "properties": {"layer": "building"},
+         "geometry": {"type": "Polygon", "coordinates": [ring]}}]}
+    p = tmp_path / "city.geojson"
+    p.write_text(json.dumps(fc))
+    vm = read_vector_map(p)
+    assert vm.count()["walkway"] == 1 and vm.count()["divider"] == 1
+    assert any("building" in n for n in vm.notes)
+    r = rasterize(vm, MapFrame((0, 0, 20, 20), 0.5))
+    assert r.layer("walkway").sum() == 1600 - 400
+    bare = tmp_path / "town_drivable_area.json"
+    bare.write_text(json.dumps({"type": "MultiPolygon", "coordinates": [[ring]]}))
+    assert read_vector_map(bare).classes_present() == ("drivable_area",)
+    empty = tmp_path / "e.geojson"
+    empty.write_text(json.dumps({"type": "FeatureCollection", "features": []}))
+    with pytest.raises(InputError, match="key 'features'.*empty"):
+        read_vector_map(empty)
+
+
+def test_av2_reader(tmp_path):
+    pt = lambda x, y: {"x": x, "y": y, "z": 0.0}  # noqa: E731
+    d = {"drivable_areas": {"1": {"id": 1, "area_boundary": [pt(0, 0), pt(50, 0), pt(50, 8), pt(0, 8)]}},
+         "lane_segments": {"7": {"id": 7, "lane_type": "VEHICLE",
+                                 "left_lane_boundary": [pt(0, 4), pt(50, 4)], "left_lane_mark_type": "DASHED_WHITE",
+                                 "right_lane_boundary": [pt(50, 0), pt(0, 0)], "right_lane_mark_type": "NONE"}},
+         "pedestrian_crossings": {"3": {"id": 3, "edge1": [pt(20, 0), pt(20, 8)], "edge2": [pt(23, 8), pt(23, 0)]}}}
+    p = tmp_path / "log_map_archive_x.json"
+    p.write_text(json.dumps(d))
+    vm = read_vector_map(p)
+    assert vm.count() == {"drivable_area": 1, "ped_crossing": 1, "walkway": 0, "stop_line": 0,
+                          "carpark_area": 0, "divider": 1}
+    assert vm.of_class("ped_crossing")[0].geometry.area == pytest.approx(24.0)  # edge2 re-oriented
+    assert vm.of_class("divider")[0].dash_m is not None
+    lane = np.asarray(vm.lanes[0].coords)
+    assert np.allclose(lane[:, 1], 2.0) and lane[-1, 0] > lane[0, 0]
+
+
+_OSM = """<?xml version='1.0' encoding='UTF-8'?>
+<osm version='0.6'>
+{nodes}
+  <way id='10'><nd ref='1'/><nd ref='2'/><tag k='type' v='line_thin'/><tag k='subtype' v='dashed'/></way>
+  <way id='11'><nd ref='4'/><nd ref='3'/><tag k='type' v='curbstone'/></way>
+  <way id='12'><nd ref='5'/><nd ref='6'/><tag k='type' v='stop_line'/></way>
+  <way id='13'><nd ref='7'/><nd ref='8'/><nd ref='9'/></way>
+  <way id='14'><nd ref='9'/><nd ref='10'/><nd ref='7'/></way>
+  <relation id='100'><member type='way' ref='10' role='left'/><member type='way' ref='11' role='right'/>
+    <tag k='type' v='lanelet'/><tag k='subtype' v='road'/><tag k='one_way' v='yes'/></relation>
+  <relation id='101'><member type='way' ref='13' role='outer'/><member type='way' ref='14' role='outer'/>
+    <tag k='type' v='multipolygon'/><tag k='subtype' v='parking'/></relation>
+</osm>
+"""
+
+
+def _osm(tmp_path, lat0=49.0, lon0=8.4):
+    # metres -> degrees with the local radii (checked against the reader's projection)
+    m_lat, m_lon = 111_211.0, 73_171.8   # WGS84 metres per degree at 49 N
+    pts = {1: (0, 0), 2: (100, 0), 3: (100, -4), 4: (0, -4), 5: (50, 0), 6: (50, -4),
+           7: (0, 20), 8: (30, 20), 9: (30, 40), 10: (0, 40)}
+    nodes = "\n".join(f"  <node id='{i}' lat='{lat0 + y / m_lat:.10f}' lon='{lon0 + x / m_lon:.10f}'/>"
+                      for i, (x, y) in pts.items())
+    p = tmp_path / "t.osm"
+    p.write_text(_OSM.format(nodes=nodes))
+    return p
+
+
+def test_local_tangent_plane_is_metric():
+    tp = LocalTangentPlane(49.0, 8.4)
+    # WGS84 at 49 N: 0.01 deg of latitude is 1112.1 m, 0.01 deg of longitude 731.7 m
+    en = tp.forward(np.array([49.0, 49.01, 49.0]), np.array([8.4, 8.4, 8.41]))
+    assert np.allclose(en[0], 0, atol=1e-6)
+    assert en[1, 1] == pytest.approx(1112.1, abs=0.3) and abs(en[1, 0]) < 1e-3
+    assert en[2, 0] == pytest.approx(731.7, abs=0.3)
+
+
+def test_lanelet2_reader_classes_and_geometry(tmp_path):
+    vm = read_vector_map(_osm(tmp_path))
+    c = vm.count()
+    assert (c["drivable_area"], c["stop_line"], c["carpark_area"], c["divider"]) == (1, 1, 1, 1)
+    road = vm.of_class("drivable_area")[0].geometry
+    assert road.area == pytest.approx(400.0, rel=0.01)            # 100 m x 4 m lanelet
+    park = vm.of_class("carpark_area")[0].geometry                 # two ways joined into a ring
+    assert park.area == pytest.approx(600.0, rel=0.01)
+    assert vm.of_class("divider")[0].dash_m == (3.0, 6.0)
+    assert len(vm.lanes) == 1 and vm.lanes[0].length == pytest.approx(100.0, rel=0.01)
+    assert vm.frame.startswith("lanelet2:enu(")
+
+
+def test_lanelet2_missing_node_and_bad_xml(tmp_path):
+    p = _osm(tmp_path)
+    p.write_text(p.read_text().replace("<nd ref='6'/>", "<nd ref='66'/>"))
+    with pytest.raises(InputError, match="key 'way 12'.*node 66 does not exist"):
+        read_vector_map(p)
+    p.write_text("<osm><node id='1' lat='49' lon='8'></osm>")
+    with pytest.raises(InputError, match="t.osm:1.*malformed OSM XML"):
+        read_vector_map(p, "lanelet2")
