@@ -1,0 +1,98 @@
+"""``bevclassic synth``: write a synthetic-town dataset in format v1."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def _sensors(text: str) -> tuple[str, ...]:
+    from ..synth.dataset import SENSORS
+
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [s for s in names if s not in SENSORS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown sensor(s) {', '.join(bad)}; choose from {', '.join(SENSORS)}")
+    return names
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return v
+
+
+def add_arguments(p):
+    p.add_argument("--out", required=True, help="dataset folder to write")
+    p.add_argument("--seed", type=_seed, default=0, help="town and sample seed (default 0)")
+    p.add_argument("--samples", type=_positive_int, default=100, help="number of samples (default 100)")
+    p.add_argument("--level", choices=("clean", "noisy", "hard"), default="noisy",
+                   help="perception corruption of the queries (default noisy)")
+    p.add_argument("--frames", type=_positive_int, default=1,
+                   help="frames per sample; K > 1 adds K-1 history frames 5 m apart (default 1)")
+    p.add_argument("--style", choices=("organic", "grid"), default="organic",
+                   help="irregular town or regular Manhattan grid (default organic)")
+    p.add_argument("--town-size", type=float, default=1000.0, metavar="M",
+                   help="edge length of the square town, metres (default 1000)")
+    p.add_argument("--window", type=float, default=500.0, metavar="M",
+                   help="search-window edge, metres (default 500, the paper's)")
+    p.add_argument("--sensors", type=_sensors, default=(), metavar="LIST",
+                   help="also simulate raw sensors: lidar, camera or lidar,camera")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    p.add_argument("--no-picture", action="store_true", help="do not write DIR/town.png")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..synth import make_town, write_dataset
+    from ..viz import colorize, save_rgb
+
+    out = Path(args.out)
+    if (out / "samples.jsonl").exists() and not args.overwrite:
+        print(f"bevclassic synth: error: {out} already holds a dataset (pass --overwrite)", file=sys.stderr)
+        return 2
+    if args.window > args.town_size:
+        print(f"bevclassic synth: error: --window {args.window:g} m is larger than --town-size "
+              f"{args.town_size:g} m", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    try:
+        town = make_town(args.seed, size_m=args.town_size, style=args.style)
+    except ValueError as e:
+        print(f"bevclassic synth: error: {e}", file=sys.stderr)
+        return 2
+    t_town = time.perf_counter() - t0
+    with tqdm(total=args.samples, desc="synth", unit="sample", file=sys.stderr) as bar:
+        summary = write_dataset(out, seed=args.seed, samples=args.samples, level=args.level,
+                                frames=args.frames, sensors=args.sensors, town_size_m=args.town_size,
+                                window_m=args.window, style=args.style, overwrite=args.overwrite,
+                                town=town, progress=bar.update)
+    if not args.no_picture:
+        rgb = colorize(town.map.layers, town.map.classes)
+        built = town.obstacle_height > 0
+        rgb[built] = (0.35 * rgb[built] + 0.65 * np.array([70, 110, 170])).astype(np.uint8)
+        save_rgb(out / "town.png", rgb)
+    dt = time.perf_counter() - t0
+    print(f"wrote {summary.samples} samples ({args.level}, {args.frames} frame(s), {args.style} town "
+          f"{args.town_size:g} m, {len(town.roads)} roads) to {out} in {dt:.1f} s "
+          f"(town {t_town:.1f} s); night {summary.night}, rain {summary.rain}"
+          + ("" if args.no_picture else f"; picture {out / 'town.png'}"))
+    return 0
