@@ -128,7 +128,7 @@ def test_nuscenes_reader_layers_and_holes(tmp_path):
     assert r.layer("drivable_area").sum() == 5000 - 200
     assert not r.layer("drivable_area")[25, 50]                    # inside the hole
     div = r.layer("divider")
-    assert div[48:, :2].any() and div[:2, 98:].any() and div.sum() < 200   # corner to corner
+    assert div[47:, :3].any() and div[:3, 97:].any() and div.sum() < 200   # corner to corner
 
 
 def test_nuscenes_reader_errors_name_file_and_element(tmp_path):

@@ -35,6 +35,9 @@ from .model import AreaFeature, LineFeature, VectorMap
 __all__ = ["rasterize", "map_frame_for", "render_vector_query", "dashed"]
 
 _SHIFT = 4
+# drawing happens on a canvas padded by this many pixels, then cropped: OpenCV clips
+# lines to the image after rounding, which would nibble at lines ending on the border
+_PAD = 3
 
 
 def map_frame_for(bounds: Sequence[float], resolution: float, *, margin_m: float = 0.0,
@@ -81,7 +84,7 @@ def dashed(line: LineString, dash_m: tuple[float, float]) -> MultiLineString:
 
 def _to_cv(frame: MapFrame, coords) -> np.ndarray:
     """World (N, 2) -> OpenCV fixed-point pixel coordinates (N, 2) int32."""
-    uv = frame.to_pixel(np.asarray(coords, float)[:, :2]) - 0.5  # OpenCV: integers on centres
+    uv = frame.to_pixel(np.asarray(coords, float)[:, :2]) - 0.5 + _PAD  # OpenCV: integers on centres
     return np.round(uv * (1 << _SHIFT)).astype(np.int32)
 
 
@@ -140,7 +143,7 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
     """
     h, w = frame.shape
     res = frame.resolution
-    masks = {c: np.zeros((h, w), np.uint8) for c in classes}
+    masks = {c: np.zeros((h + 2 * _PAD, w + 2 * _PAD), np.uint8) for c in classes}
     x0, y0, x1, y1 = frame.bounds
     pad = 2 * res
     clip = (x0 - pad, y0 - pad, x1 + pad, y1 + pad)
@@ -164,7 +167,7 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
             _fill(mask, frame, g.buffer((f.width_m - res) / 2, cap_style="flat", join_style="mitre",
                                         mitre_limit=2.0))
         _trace(mask, frame, g)
-    layers = np.stack([masks[c].astype(bool) for c in classes]) if classes else np.zeros((0, h, w), bool)
+    layers = np.stack([masks[c][_PAD:_PAD + h, _PAD:_PAD + w].astype(bool) for c in classes]) if classes else np.zeros((0, h, w), bool)
     return MapRaster(layers, tuple(classes), frame)
 
 
