@@ -1,0 +1,221 @@
+"""Pinhole cameras of a vehicle rig: intrinsics, ego-from-camera extrinsics, image I/O.
+
+Conventions
+-----------
+* Camera frame: OpenCV optical frame, x right, y down, z forward (nuScenes, KITTI).
+* ``K`` maps camera points to image pixels in OpenCV's convention: integer pixel
+  coordinates are pixel *centres* (``(0, 0)`` is the centre of the top-left pixel).
+* ``T_ego_cam`` (4 x 4) maps points of the camera frame into the ego frame
+  (x forward, y left, z up, origin on the ground), as in the dataset format.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["Camera", "read_image", "cameras_from_sensors", "nuscenes_rig", "NUSCENES_CAMERAS"]
+
+#: nuScenes surround cameras, in a clockwise order starting at the front.
+NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
+                    "CAM_FRONT_LEFT")
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """One calibrated pinhole camera.
+
+    Attributes
+    ----------
+    name : str
+    K : (3, 3) float ndarray
+        Intrinsics (OpenCV pixel-centre convention).
+    T_ego_cam : (4, 4) float ndarray
+        Camera -> ego rigid transform.
+    size : (width, height)
+        Image size in pixels.
+    """
+
+    name: str
+    K: np.ndarray
+    T_ego_cam: np.ndarray
+    size: tuple[int, int]
+
+    def __post_init__(self):
+        K = np.asarray(self.K, float)
+        T = np.asarray(self.T_ego_cam, float)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"camera {self.name}: K must be a finite 3x3 with positive focal lengths")
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"camera {self.name}: T_ego_cam must be a finite 4x4 matrix")
+        R = T[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+            raise ValueError(f"camera {self.name}: T_ego_cam rotation is not a rotation matrix")
+        w, h = (int(v) for v in self.size)
+        if w <= 0 or h <= 0:
+            raise ValueError(f"camera {self.name}: image size must be positive, got {self.size}")
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "T_ego_cam", T)
+        object.__setattr__(self, "size", (w, h))
+
+    @property
+    def T_cam_ego(self) -> np.ndarray:
+        """(4, 4) ego -> camera."""
+        return np.linalg.inv(self.T_ego_cam)
+
+    @property
+    def position(self) -> np.ndarray:
+        """(3,) camera centre in the ego frame, metres."""
+        return self.T_ego_cam[:3, 3].copy()
+
+    @property
+    def axis(self) -> np.ndarray:
+        """(3,) unit optical axis in the ego frame."""
+        return self.T_ego_cam[:3, 2].copy()
+
+    @property
+    def yaw(self) -> float:
+        """Heading of the optical axis in the ego frame, radians (0 = forward, + = left)."""
+        a = self.axis
+        return math.atan2(a[1], a[0])
+
+    def project(self, points_ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project ego points into the image.
+
+        Parameters
+        ----------
+        points_ego : (..., 3) float
+            Points in the ego frame, metres.
+
+        Returns
+        -------
+        uv : (..., 2) float64
+            Image pixel coordinates (OpenCV convention); meaningless where ``depth <= 0``.
+        depth : (...,) float64
+            Camera z (distance along the optical axis), metres.
+        """
+        p = np.asarray(points_ego, float)
+        T = self.T_cam_ego
+        pc = p @ T[:3, :3].T + T[:3, 3]
+        depth = pc[..., 2]
+        z = np.where(depth > 1e-9, depth, 1e-9)
+        uvw = pc @ self.K.T
+        uv = uvw[..., :2] / z[..., None]
+        return uv, depth
+
+    def in_image(self, uv: np.ndarray, depth: np.ndarray, *, border_px: float = 0.0) -> np.ndarray:
+        """Bool mask of projections in front of the camera and inside the image."""
+        w, h = self.size
+        return ((depth > 0) & (uv[..., 0] >= -0.5 + border_px) & (uv[..., 0] <= w - 0.5 - border_px)
+                & (uv[..., 1] >= -0.5 + border_px) & (uv[..., 1] <= h - 0.5 - border_px))
+
+    def scaled(self, factor: float) -> "Camera":
+        """The same camera with the image resized by ``factor`` (intrinsics rescaled).
+
+        Pixel centres map as ``u' + 0.5 = factor * (u + 0.5)``.
+        """
+        S = np.array([[factor, 0.0, 0.5 * factor - 0.5], [0.0, factor, 0.5 * factor - 0.5], [0, 0, 1]])
+        w, h = self.size
+        return Camera(self.name, S @ self.K, self.T_ego_cam,
+                      (int(round(w * factor)), int(round(h * factor))))
+
+
+def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None,
+               line: int | None = None) -> np.ndarray:
+    """Read a colour image as (H, W, 3) uint8 RGB; errors name the referencing file/key."""
+    import cv2
+
+    path = Path(path)
+    where = dict(file=file_for_errors or path, line=line, key=key)
+    if not path.is_file():
+        raise InputError(f"image file not found: {path}", **where)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"cannot decode image {path}", **where)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
+                         file_for_errors=None, line: int | None = None,
+                         load_images: bool = True) -> list[tuple[Camera, np.ndarray | None]]:
+    """Cameras (and their images) of a sample's ``sensors`` entry (dataset format v1).
+
+    Parameters
+    ----------
+    sensors : mapping
+        The sample's ``sensors`` object; ``cameras`` is a list of
+        ``{"name", "image", "K", "T_ego_cam"}``.
+    root : path, optional
+        Dataset folder that image paths are relative to.
+    load_images : bool
+        Read the images (the camera size comes from the image); when False the
+        image size is read from the optional ``width``/``height`` keys.
+
+    Returns
+    -------
+    list of (Camera, (H, W, 3) uint8 RGB image or None)
+    """
+    cams = sensors.get("cameras", []) if isinstance(sensors, Mapping) else None
+    if not isinstance(cams, list):
+        raise InputError("must be a list", file=file_for_errors, line=line, key="sensors.cameras")
+    root = Path(root) if root is not None else Path(".")
+    out = []
+    for j, c in enumerate(cams):
+        k = f"sensors.cameras[{j}]"
+        if not isinstance(c, Mapping):
+            raise InputError("must be an object", file=file_for_errors, line=line, key=k)
+        for req in ("name", "image", "K", "T_ego_cam"):
+            if req not in c:
+                raise InputError("missing required key", file=file_for_errors, line=line, key=f"{k}.{req}")
+        img = None
+        if load_images:
+            img = read_image(root / c["image"], key=f"{k}.image", file_for_errors=file_for_errors, line=line)
+            size = (img.shape[1], img.shape[0])
+        else:
+            size = (int(c.get("width", 1600)), int(c.get("height", 900)))
+        try:
+            cam = Camera(str(c["name"]), np.asarray(c["K"], float), np.asarray(c["T_ego_cam"], float), size)
+        except (ValueError, TypeError) as e:
+            raise InputError(str(e), file=file_for_errors, line=line, key=k) from None
+        out.append((cam, img))
+    return out
+
+
+def nuscenes_rig(calib_path: str | Path, *, names: Sequence[str] = NUSCENES_CAMERAS) -> dict:
+    """Read a nuScenes keyframe's ``calib_pose.json`` (mmdetection3d info layout).
+
+    Returns
+    -------
+    dict with ``cameras`` (name -> Camera), ``files`` (name -> image path),
+    ``lidar2cam`` (name -> (4, 4)), ``lidar2ego`` (4, 4), ``ego2global`` (4, 4),
+    ``lidar_file`` (path).
+    """
+    path = Path(calib_path)
+    if not path.is_file():
+        raise InputError("calibration file not found", file=path)
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise InputError(f"malformed JSON ({e.msg})", file=path, line=e.lineno) from None
+    cams, files, l2c = {}, {}, {}
+    for name in names:
+        c = d.get("cameras", {}).get(name)
+        if c is None:
+            raise InputError("camera missing", file=path, key=f"cameras.{name}")
+        try:
+            cams[name] = Camera(name, np.asarray(c["cam2img"], float)[:3, :3], np.asarray(c["cam2ego"], float),
+                                (int(c["width"]), int(c["height"])))
+        except KeyError as e:
+            raise InputError("missing required key", file=path, key=f"cameras.{name}.{e.args[0]}") from None
+        files[name] = path.parent / c["file"]
+        l2c[name] = np.asarray(c["lidar2cam"], float)
+    return {"cameras": cams, "files": files, "lidar2cam": l2c,
+            "lidar2ego": np.asarray(d["lidar"]["lidar2ego"], float),
+            "ego2global": np.asarray(d["ego2global"], float),
+            "lidar_file": path.parent / d["lidar"]["file"]}
