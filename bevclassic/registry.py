@@ -26,7 +26,7 @@ ENTRY_POINT_GROUP = "bevclassic.plugins"
 # modules whose import registers the built-in stages of each kind
 _BUILTIN_MODULES = {
     "segmenter": ("bevclassic.segmentation",),
-    "retriever": ("bevclassic.retrieval",),
+    "retriever": ("bevclassic.retrieval", "bevclassic.learned"),
     "aligner": ("bevclassic.alignment",),
 }
 
