@@ -1,0 +1,100 @@
+"""``bevclassic train-retriever``: train the learned cross-attention retriever.
+
+Example::
+
+    bevclassic train-retriever data/train_a data/train_b --out models/tiny.pt --epochs 6 \\
+        --val data/heldout
+    bevclassic eval data/heldout --preset learned --set retriever.options.model=models/tiny.pt
+
+Needs torch (``pip install 'bevclassic[learned]'``).
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+
+def add_arguments(p):
+    p.add_argument("datasets", nargs="+", metavar="DATASET", help="training dataset folder(s), format v1")
+    p.add_argument("--out", required=True, metavar="MODEL", help="model file to write (e.g. model.pt)")
+    p.add_argument("--val", metavar="DATASET", help="held-out dataset scored after every epoch")
+    p.add_argument("--epochs", type=int, default=None, help="passes over the training data (default 10)")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (AdamW)")
+    p.add_argument("--windows-per-sample", type=int, default=None,
+                   help="random search windows drawn per sample and epoch (default 4)")
+    p.add_argument("--backbone", choices=("tiny", "dinov2"), default=None,
+                   help="frozen feature backbone (default tiny)")
+    p.add_argument("--backbone-weights", metavar="PATH",
+                   help="local DINOv2 ViT/14 checkpoint (for --backbone dinov2; nothing is downloaded)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any training option, e.g. sigma_d=30, lambda_ce=0.5, model.dim=64, "
+                        "model.train_backbone=true (repeatable)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the toolkit targets shared CPU machines)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _config(args):
+    from ..config import apply_overrides, from_mapping, parse_overrides, to_mapping
+    from ..learned.train import TrainConfig
+
+    base = to_mapping(TrainConfig())
+    flags = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr,
+             "windows_per_sample": args.windows_per_sample, "seed": args.seed}
+    over: dict = {k: v for k, v in flags.items() if v is not None}
+    model_over = {}
+    if args.backbone is not None:
+        model_over["backbone"] = args.backbone
+    if args.backbone_weights is not None:
+        model_over["backbone_weights"] = args.backbone_weights
+    if model_over:
+        over["model"] = model_over
+    merged = apply_overrides(apply_overrides(base, over), parse_overrides(args.set))
+    return from_mapping(TrainConfig, merged, where="train-retriever")
+
+
+def run(args) -> int:
+    from .._optional import require
+
+    torch = require("torch")
+    from ..dataset import Dataset
+    from ..learned.nets import save_model
+    from ..learned.train import evaluate, train
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    config = _config(args)
+    train_sets = [Dataset(d) for d in args.datasets]
+    val = Dataset(args.val) if args.val else None
+    progress = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        def progress(it, total, desc):
+            return tqdm(it, total=total, desc=desc, leave=False, file=sys.stderr)
+
+    def on_epoch(rec):
+        line = (f"epoch {rec['epoch']:>3}  loss {rec['loss']:.4f}  train top-1x1 {rec['train_top1']:.3f} "
+                f"top-3x3 {rec['train_top3x3']:.3f}  ({rec['seconds']:.1f} s)")
+        if "val_loss" in rec:
+            line += (f"  | val loss {rec['val_loss']:.4f} top-1x1 {rec['val_top1']:.3f} "
+                     f"top-3x3 {rec['val_top3x3']:.3f} (chance {rec['val_chance_top3x3']:.3f})")
+        print(line, flush=True)
+
+    n = sum(len(d) for d in train_sets)
+    print(f"training the learned retriever ({config.model.backbone} backbone) on {n} samples "
+          f"from {len(train_sets)} dataset(s), {config.epochs} epochs", flush=True)
+    result = train(train_sets, config=config, val=val, progress=progress, on_epoch=on_epoch)
+    from ..config import to_mapping
+
+    meta = {"train_config": to_mapping(config), "history": result.history,
+            "datasets": [str(d) for d in args.datasets], "val": args.val}
+    save_model(args.out, result.model, meta=meta)
+    summary = {"model": args.out, "final_loss": result.history[-1]["loss"] if result.history else None}
+    if val is not None:
+        summary.update({f"val_{k}": v for k, v in evaluate(result.model, val, config=config).items()})
+    print(json.dumps(summary, indent=2))
+    print(f"use it with: bevclassic eval DATASET --preset learned --set retriever.options.model={args.out}")
+    return 0

@@ -1,0 +1,133 @@
+"""Retriever ``learned``: the paper's cross-attention coarse stage, as a registered plugin.
+
+Importing this module is cheap (no torch); building a :class:`LearnedRetriever`
+needs torch (``pip install 'bevclassic[learned]'``) and a model file written by
+``bevclassic train-retriever``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .._optional import require
+from ..errors import ConfigError, InputError
+from ..grid import SearchGrid
+from ..raster import BEVRaster, MapRaster
+from ..registry import register
+from ..stages import Candidate, Retrieval
+
+__all__ = ["LearnedRetriever", "LearnedIndex", "margin_of"]
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedIndex:
+    """A prepared map window: its grid and the network's grid tokens.
+
+    Attributes
+    ----------
+    grid : SearchGrid
+    tokens : torch.Tensor, (1, cells * cells, D) float32, row-major from the north-west cell
+    """
+
+    grid: SearchGrid
+    tokens: Any
+
+
+def margin_of(scores: np.ndarray, best: tuple[int, int]) -> float:
+    """Best minus the highest score outside the best cell's 3x3 block (scores are
+    probabilities, so the margin is in [0, 1])."""
+    n = scores.shape[0]
+    outside = scores.copy()
+    outside[max(0, best[0] - 1):best[0] + 2, max(0, best[1] - 1):best[1] + 2] = -np.inf
+    second = outside.max() if np.isfinite(outside).any() and n > 0 else 0.0
+    second = 0.0 if not np.isfinite(second) else second
+    return float(np.clip(scores[best] - second, 0.0, 1.0))
+
+
+@register("retriever", "learned")
+class LearnedRetriever:
+    """Cross-attention over a 10 x 10 grid of map tokens (BEVMapMatch), from a trained model file.
+
+    ``cell_scores`` are softmax probabilities over the cells; candidates are ranked
+    by logit and carry the cell centre only (``pose`` is None: the heading is left to
+    the aligner's rotation search).
+    """
+
+    @dataclass(frozen=True)
+    class Config:
+        """Options.
+
+        model : path of a model file from ``bevclassic train-retriever`` (required).
+        backbone_weights : DINOv2 checkpoint path, overriding the one saved in the model
+            (for a model trained on another machine); unused by the tiny backbone.
+        device : torch device, "cpu" by default.
+        candidates : how many ranked cells to return.
+        threads : torch CPU threads (0 = leave torch's default).
+        """
+
+        model: str = ""
+        backbone_weights: str = ""
+        device: str = "cpu"
+        candidates: int = 10
+        threads: int = 0
+
+    def __init__(self, config: "LearnedRetriever.Config"):
+        self.config = config
+        torch = require("torch")
+        if not config.model:
+            raise ConfigError("retriever 'learned' needs option 'model': the path of a model file "
+                              "(train one with: bevclassic train-retriever DATASET --out MODEL)")
+        if config.candidates < 1:
+            raise ConfigError(f"retriever[learned].candidates must be >= 1, got {config.candidates}")
+        if config.threads > 0:
+            torch.set_num_threads(config.threads)
+        from .nets import load_model
+
+        self.model = load_model(config.model, backbone_weights=config.backbone_weights,
+                                device=config.device)
+        self._torch = torch
+
+    @property
+    def classes(self) -> tuple[str, ...]:
+        return self.model.classes
+
+    def _tensor(self, array: np.ndarray):
+        return self._torch.from_numpy(np.ascontiguousarray(array))[None].to(self.config.device)
+
+    def prepare(self, window: MapRaster, grid: SearchGrid) -> LearnedIndex:
+        """Grid tokens of one map window (computed once, reused for every query)."""
+        from .data import map_input
+
+        cfg = self.model.cfg
+        if grid.cells != cfg.cells:
+            raise InputError(f"the model predicts a {cfg.cells} x {cfg.cells} grid but the dataset "
+                             f"asks for {grid.cells} x {grid.cells} (grid_cells)", key="grid_cells")
+        x = map_input(window, self.model.classes, resolution=cfg.resolution)
+        with self._torch.inference_mode():
+            tokens = self.model.encode_map(self._tensor(x))
+        return LearnedIndex(grid, tokens)
+
+    def logits(self, query: BEVRaster, index: LearnedIndex) -> np.ndarray:
+        """(cells, cells) float32 logits, row 0 north."""
+        from .data import query_input
+
+        cfg = self.model.cfg
+        q = query_input(query, self.model.classes, resolution=cfg.resolution, size_m=cfg.query_size_m)
+        with self._torch.inference_mode():
+            out = self.model.score(self._tensor(q), index.tokens)
+        return out[0].float().cpu().numpy().reshape(cfg.cells, cfg.cells)
+
+    def retrieve(self, query: BEVRaster, index: LearnedIndex) -> Retrieval:
+        n = index.grid.cells
+        if not query.valid.any():
+            return Retrieval.failed("query has no valid pixels", n)
+        logits = self.logits(query, index)
+        z = logits - logits.max()
+        probs = np.exp(z) / np.exp(z).sum()
+        order = np.argsort(-logits, axis=None, kind="stable")[: self.config.candidates]
+        cands = tuple(Candidate((int(i // n), int(i % n)), float(probs.flat[i])) for i in order)
+        best = cands[0].cell
+        return Retrieval(cands, probs.astype(np.float64), margin_of(probs, best), True, "",
+                         {"logits": logits})

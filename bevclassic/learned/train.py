@@ -1,0 +1,323 @@
+"""Training and scoring of the learned retriever on datasets in format v1 (torch).
+
+Every sample with a ``query`` and a ``pose`` is a training example. Each epoch draws
+``windows_per_sample`` search windows per sample by the paper's rule (window centre =
+truth + uniform offset up to ``max_offset_m``), gives the query a random heading and
+the world a random rotation by a multiple of 90 degrees / mirror (``augment``), so the
+network cannot learn where the truth sits in the window or which way is north.
+
+The library does not print: pass ``progress`` (e.g. ``tqdm``) and ``on_epoch`` to see
+what happens.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from .._optional import require
+from ..dataset import Dataset
+from ..errors import DatasetError
+from ..grid import SearchGrid
+from ..geometry import MapFrame
+from .data import Example, augment, cell_targets, downsample_map, map_input, query_input, random_window
+
+torch = require("torch")
+
+from .nets import CrossAttentionRetriever, ModelConfig, count_parameters, retrieval_loss  # noqa: E402
+
+__all__ = ["TrainConfig", "TrainResult", "TrainingSet", "train", "evaluate"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Options of :func:`train`.
+
+    Attributes
+    ----------
+    model : the architecture (see :class:`~bevclassic.learned.nets.ModelConfig`)
+    epochs, batch_size, lr, weight_decay : AdamW optimisation
+    lambda_ce : weight of the soft-target cross-entropy term of the paper's loss
+    sigma_d : metres, width of the Gaussian soft target over cell centres
+    windows_per_sample : random search windows drawn per sample and epoch
+    max_offset_m : the truth's offset from the window centre, per axis (paper: 200 m)
+    augment : random query heading and world rotation / mirror
+    seed : data order and augmentation seed
+    """
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    epochs: int = 10
+    batch_size: int = 16
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    lambda_ce: float = 1.0
+    sigma_d: float = 25.0
+    windows_per_sample: int = 4
+    max_offset_m: float = 200.0
+    augment: bool = True
+    seed: int = 0
+
+
+@dataclass
+class TrainResult:
+    """The trained model and what happened.
+
+    Attributes
+    ----------
+    model : CrossAttentionRetriever (eval mode)
+    history : one dict per epoch: epoch, loss (mean training loss), seconds, and
+        val_loss / val_top1 / val_top3x3 when a validation set was given.
+    """
+
+    model: CrossAttentionRetriever
+    history: list[dict]
+
+
+@dataclass(frozen=True, eq=False)
+class _Item:
+    sample_id: str
+    map_key: tuple[str, str]
+    query: np.ndarray
+    xy: tuple[float, float]
+    window: tuple[float, float, float, float]
+    cells: int
+
+
+class TrainingSet:
+    """The training examples of a dataset at the model's input resolution.
+
+    Maps are block-averaged once; queries are prepared once; windows are cut from the
+    prepared maps, so drawing many windows per sample is cheap.
+    """
+
+    def __init__(self, datasets: Dataset | Sequence[Dataset], cfg: ModelConfig, classes=None):
+        datasets = [datasets] if isinstance(datasets, Dataset) else list(datasets)
+        if not datasets:
+            raise ValueError("no training dataset given")
+        self.cfg = cfg
+        self.classes = tuple(classes or datasets[0].classes)
+        self.maps: dict[tuple[str, str], tuple[np.ndarray, MapFrame]] = {}
+        self.items: list[_Item] = []
+        for dataset in datasets:
+            path = dataset.root / "samples.jsonl"
+            if dataset.header.grid_cells != cfg.cells:
+                raise DatasetError(f"dataset grid_cells {dataset.header.grid_cells} != model cells "
+                                   f"{cfg.cells}", file=dataset.root / "dataset.json", key="grid_cells")
+            for s in dataset:
+                if s.pose is None or s.query is None:
+                    continue
+                key = (str(dataset.root), s.map)
+                if key not in self.maps:
+                    m = dataset.load_map(s.map, sample=s).with_classes(self.classes)
+                    self.maps[key] = downsample_map(m, cfg.resolution)
+                q = query_input(dataset.load_query(s), self.classes, resolution=cfg.resolution,
+                                size_m=cfg.query_size_m)
+                win = dataset.window_bounds(s)
+                if not SearchGrid(win, cfg.cells).contains(s.pose.xy):
+                    raise DatasetError("the true pose lies outside the sample's window", file=path,
+                                       line=s.line, key="pose")
+                self.items.append(_Item(s.id, key, q, (s.pose.x, s.pose.y), win, cfg.cells))
+        if not self.items:
+            raise DatasetError("no sample has both 'query' and 'pose': nothing to train on",
+                               file=datasets[0].root / "samples.jsonl")
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def example(self, item: _Item, window) -> Example | None:
+        stack, frame = self.maps[item.map_key]
+        rs, cs, crop = frame.crop_slices(_clip(window, frame))
+        grid = SearchGrid(crop.bounds, item.cells)
+        if not grid.contains(item.xy):
+            return None
+        cell, d2 = cell_targets(grid, item.xy)
+        return Example(item.query, stack[:, rs, cs], cell, d2)
+
+    def draw(self, rng: np.random.Generator, *, windows_per_sample: int, max_offset_m: float,
+             augment_: bool) -> list[Example]:
+        """One epoch of examples, shuffled."""
+        out = []
+        for item in self.items:
+            frame = self.maps[item.map_key][1]
+            size = (item.window[2] - item.window[0], item.window[3] - item.window[1])
+            for j in range(windows_per_sample):
+                win = item.window if j == 0 else \
+                    random_window(item.xy, rng, frame=frame, size_m=size, max_offset_m=max_offset_m)
+                ex = self.example(item, win if win is not None else item.window)
+                if ex is None:
+                    continue
+                out.append(augment(ex, rng) if augment_ else ex)
+        order = rng.permutation(len(out))
+        return [out[i] for i in order]
+
+
+def _clip(window, frame: MapFrame):
+    b = frame.bounds
+    return (max(window[0], b[0]), max(window[1], b[1]), min(window[2], b[2]), min(window[3], b[3]))
+
+
+def _batches(examples: list[Example], size: int) -> Iterable[list[Example]]:
+    for i in range(0, len(examples), size):
+        yield examples[i:i + size]
+
+
+def _batch_loss(model, batch: list[Example], *, lambda_ce: float, sigma_d: float):
+    """Mean loss over a batch; examples of different map shapes are stacked separately."""
+    groups: dict[tuple, list[Example]] = {}
+    for ex in batch:
+        groups.setdefault(ex.map.shape, []).append(ex)
+    total, logits_all = 0.0, []
+    for exs in groups.values():
+        q = torch.from_numpy(np.stack([e.query for e in exs]))
+        m = torch.from_numpy(np.stack([e.map for e in exs]))
+        n = exs[0].dist2.shape[0]
+        tgt = torch.tensor([e.cell[0] * n + e.cell[1] for e in exs])
+        d2 = torch.from_numpy(np.stack([e.dist2.reshape(-1) for e in exs]))
+        logits = model(q, m)
+        total = total + retrieval_loss(logits, tgt, d2, lambda_ce=lambda_ce, sigma_d=sigma_d) * len(exs)
+        logits_all.append((logits.detach(), tgt))
+    return total / len(batch), logits_all
+
+
+def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainConfig(), val: Dataset | None = None,
+          progress: Callable | None = None, on_epoch: Callable[[dict], None] | None = None,
+          max_steps: int | None = None) -> TrainResult:
+    """Train a :class:`CrossAttentionRetriever` on ``dataset``.
+
+    Parameters
+    ----------
+    dataset : one or several datasets of training samples (each needs ``query`` and ``pose``).
+    config : TrainConfig
+    val : optional held-out dataset scored after every epoch (top-1x1, top-3x3, loss).
+    progress : wraps each epoch's batch iterable, e.g. ``functools.partial(tqdm, desc=...)``;
+        called as ``progress(iterable, total=n_batches, desc="epoch i")``.
+    on_epoch : called with each epoch's history dict.
+    max_steps : stop after this many optimiser steps in total (for tests).
+    """
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    data = TrainingSet(dataset, config.model)
+    model = CrossAttentionRetriever(config.model, data.classes)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    per_epoch = math.ceil(len(data) * config.windows_per_sample / config.batch_size)
+    total_steps = config.epochs * per_epoch if max_steps is None else min(max_steps, config.epochs * per_epoch)
+    warm = max(1, total_steps // 20)
+
+    def lr_factor(step: int) -> float:
+        # short linear warm-up, then cosine decay to 5 % of the peak
+        if step < warm:
+            return (step + 1) / warm
+        t = (step - warm) / max(1, total_steps - warm)
+        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+    history: list[dict] = []
+    steps = 0
+    trainable, total = count_parameters(model)
+    for epoch in range(1, config.epochs + 1):
+        t0 = time.perf_counter()
+        model.train()
+        examples = data.draw(rng, windows_per_sample=config.windows_per_sample,
+                             max_offset_m=config.max_offset_m, augment_=config.augment)
+        batches = list(_batches(examples, config.batch_size))
+        it = progress(batches, total=len(batches), desc=f"epoch {epoch}") if progress else batches
+        losses, hits1, hits3, seen = [], 0, 0, 0
+        for batch in it:
+            if steps >= total_steps:
+                break
+            loss, outs = _batch_loss(model, batch, lambda_ce=config.lambda_ce, sigma_d=config.sigma_d)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            steps += 1
+            losses.append(float(loss.detach()) * len(batch))
+            seen += len(batch)
+            n = config.model.cells
+            for logits, tgt in outs:
+                pred = logits.argmax(1)
+                hits1 += int((pred == tgt).sum())
+                hits3 += int(((pred // n - tgt // n).abs().le(1) & (pred % n - tgt % n).abs().le(1)).sum())
+        rec = {"epoch": epoch, "loss": sum(losses) / max(1, seen), "train_top1": hits1 / max(1, seen),
+               "train_top3x3": hits3 / max(1, seen), "examples": seen, "steps": steps,
+               "seconds": time.perf_counter() - t0, "trainable_parameters": trainable,
+               "parameters": total}
+        if val is not None:
+            rec.update({f"val_{k}": v for k, v in evaluate(model, val, config=config).items()
+                        if k in ("loss", "top1", "top3x3", "chance_top3x3")})
+        history.append(rec)
+        if on_epoch is not None:
+            on_epoch(rec)
+        if steps >= total_steps:
+            break
+    model.eval()
+    return TrainResult(model, history)
+
+
+def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainConfig | None = None,
+             batch_size: int = 16, limit: int | None = None) -> dict:
+    """Score a model on every sample's own window and query (no augmentation).
+
+    Returns
+    -------
+    dict with n, top1 (top-1x1 accuracy), top3x3, chance_top3x3 (what a uniformly
+    random cell would score on these samples), loss, and ms_per_query (process time
+    of the query half, the map half being shared per window).
+    """
+    lam = config.lambda_ce if config else 1.0
+    sig = config.sigma_d if config else 25.0
+    cfg = model.cfg
+    model.eval()
+    rows = []
+    for s in dataset:
+        if s.pose is None or s.query is None:
+            continue
+        window, grid = dataset.load_window(s)
+        if grid.cells != cfg.cells:
+            raise DatasetError(f"dataset grid_cells {grid.cells} != model cells {cfg.cells}",
+                               file=dataset.root / "dataset.json", key="grid_cells")
+        cell, d2 = cell_targets(grid, s.pose.xy)
+        rows.append(Example(query_input(dataset.load_query(s), model.classes, resolution=cfg.resolution,
+                                        size_m=cfg.query_size_m),
+                            map_input(window, model.classes, resolution=cfg.resolution), cell, d2))
+        if limit is not None and len(rows) >= limit:
+            break
+    if not rows:
+        raise DatasetError("no sample has both 'query' and 'pose'", file=dataset.root / "samples.jsonl")
+    n = cfg.cells
+    hit1 = hit3 = 0
+    chance = 0.0
+    loss_sum = 0.0
+    q_time = 0.0
+    with torch.inference_mode():
+        for batch in _batches(rows, batch_size):
+            groups: dict[tuple, list[Example]] = {}
+            for ex in batch:
+                groups.setdefault(ex.map.shape, []).append(ex)
+            for exs in groups.values():
+                grid_tok = model.encode_map(torch.from_numpy(np.stack([e.map for e in exs])))
+                t0 = time.process_time()
+                logits = model.score(torch.from_numpy(np.stack([e.query for e in exs])), grid_tok)
+                q_time += time.process_time() - t0
+                tgt = torch.tensor([e.cell[0] * n + e.cell[1] for e in exs])
+                d2 = torch.from_numpy(np.stack([e.dist2.reshape(-1) for e in exs]))
+                loss_sum += float(retrieval_loss(logits, tgt, d2, lambda_ce=lam, sigma_d=sig)) * len(exs)
+                pred = logits.argmax(1)
+                hit1 += int((pred == tgt).sum())
+                hit3 += int(((pred // n - tgt // n).abs().le(1) & (pred % n - tgt % n).abs().le(1)).sum())
+                for e in exs:
+                    r, c = e.cell
+                    chance += (min(n, r + 2) - max(0, r - 1)) * (min(n, c + 2) - max(0, c - 1)) / (n * n)
+    k = len(rows)
+    return {"n": k, "top1": hit1 / k, "top3x3": hit3 / k, "chance_top3x3": chance / k,
+            "loss": loss_sum / k, "ms_per_query": 1000 * q_time / k}
+
+
+def config_with(config: TrainConfig, **model_overrides) -> TrainConfig:
+    """A copy of ``config`` with some :class:`ModelConfig` fields replaced."""
+    return dataclasses.replace(config, model=dataclasses.replace(config.model, **model_overrides))
