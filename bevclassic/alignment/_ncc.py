@@ -1,0 +1,113 @@
+"""Masked multi-class normalized cross-correlation by FFT, and peak interpolation.
+
+Score of placing a query template ``q`` (C, h, w) with validity ``mask`` (h, w) at
+offset ``(i, j)`` of a map canvas ``M`` (C, H, W)::
+
+    ncc(i, j) = sum_c <qz_c, M_c[i:i+h, j:j+w]>
+                / ( sqrt(sum_c |qz_c|^2) * sqrt(sum_c var_c(i, j)) )
+
+with ``qz_c = mask * (q_c - mean of q_c over the mask)`` and ``var_c`` the map's
+variance of class ``c`` under the mask (times the mask size). Unknown query pixels
+do not count at all; all classes share one normalisation (the joint NCC of the
+stacked classes, as ``cv2.TM_CCOEFF_NORMED`` does for multi-channel images).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft as sfft
+
+__all__ = ["MapSpectrum", "masked_ncc", "parabolic_offset", "subpixel_peak"]
+
+# below this map variance a placement sees a (nearly) constant map: no evidence
+_MIN_VAR_FRACTION = 1e-3
+
+
+class MapSpectrum:
+    """FFTs of one map canvas, reused by every template placed on it.
+
+    Parameters
+    ----------
+    layers : (C, H, W) float32
+        Map canvas (already class-weighted).
+    template_shape : (h, w)
+        Size of the templates that will be correlated with it.
+    """
+
+    def __init__(self, layers: np.ndarray, template_shape: tuple[int, int]):
+        c, h, w = layers.shape
+        th, tw = template_shape
+        if th > h or tw > w:
+            raise ValueError(f"template {template_shape} larger than the map canvas {(h, w)}")
+        self.shape = (h, w)
+        self.template_shape = (th, tw)
+        self.out_shape = (h - th + 1, w - tw + 1)
+        self.fft_shape = (sfft.next_fast_len(h, real=True), sfft.next_fast_len(w, real=True))
+        padded = np.zeros((c + 1,) + self.fft_shape, np.float32)
+        padded[:c, :h, :w] = layers
+        padded[c, :h, :w] = (layers * layers).sum(axis=0)
+        f = sfft.rfft2(padded, workers=1)
+        self.f_layers, self.f_sq = f[:c], f[c]
+
+
+def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """NCC surfaces of K templates over the map canvas (valid placements only).
+
+    Parameters
+    ----------
+    spec : MapSpectrum
+    templates : (K, C, h, w) float32
+    masks : (K, h, w) float32 in {0, 1}
+
+    Returns
+    -------
+    (K, H - h + 1, W - w + 1) float32 in [-1, 1]; row ``i``, column ``j`` is the
+    template's top-left corner at canvas pixel (row i, col j). Placements where the
+    map is (nearly) constant under the mask score 0.
+    """
+    k = templates.shape[0]
+    oh, ow = spec.out_shape
+    n = masks.reshape(k, -1).sum(axis=1)  # (K,)
+    n_safe = np.maximum(n, 1.0)
+    means = (templates * masks[:, None]).sum(axis=(2, 3)) / n_safe[:, None]
+    qz = (templates - means[:, :, None, None]) * masks[:, None]
+    q_energy = (qz * qz).sum(axis=(1, 2, 3))  # (K,)
+    # zero-pad by hand: scipy's ``s=`` padding is several times slower than a plain copy
+    th, tw = spec.template_shape
+    c = qz.shape[1]
+    padded = np.zeros((k, c + 1) + spec.fft_shape, np.float32)
+    padded[:, :c, :th, :tw] = qz
+    padded[:, c, :th, :tw] = masks
+    f = sfft.rfft2(padded, workers=1)
+    fq, fm = f[:, :c], f[:, c]
+    spectra = np.empty((k, c + 2) + f.shape[2:], f.dtype)
+    spectra[:, 0] = (np.conj(fq) * spec.f_layers[None]).sum(axis=1)
+    spectra[:, 1:c + 1] = np.conj(fm)[:, None] * spec.f_layers[None]
+    spectra[:, c + 1] = np.conj(fm) * spec.f_sq[None]
+    sums = sfft.irfft2(spectra, s=spec.fft_shape, workers=1)[:, :, :oh, :ow]
+    num, sm, smm = sums[:, 0], sums[:, 1:c + 1], sums[:, c + 1]
+    var = smm - (sm * sm).sum(axis=1) / n_safe[:, None, None]
+    # var is a sum over n pixels of variances <= 0.25 per class; tiny = constant map
+    floor = _MIN_VAR_FRACTION * n_safe[:, None, None]
+    den = np.sqrt(np.maximum(q_energy, 1e-12))[:, None, None] * np.sqrt(np.maximum(var, floor))
+    out = np.where(var > floor, num / den, 0.0)
+    out[n < 1] = 0.0
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+
+def parabolic_offset(left: float, mid: float, right: float) -> float:
+    """Vertex of the parabola through (-1, left), (0, mid), (1, right), in [-0.5, 0.5]."""
+    den = left - 2.0 * mid + right
+    if not np.isfinite(den) or den >= -1e-12:
+        return 0.0
+    return float(np.clip(0.5 * (left - right) / den, -0.5, 0.5))
+
+
+def subpixel_peak(surface: np.ndarray, row: int, col: int) -> tuple[float, float]:
+    """Sub-pixel (row, col) of a peak by separable parabolic fits (edges stay integer)."""
+    h, w = surface.shape
+    dr = dc = 0.0
+    if 0 < row < h - 1:
+        dr = parabolic_offset(surface[row - 1, col], surface[row, col], surface[row + 1, col])
+    if 0 < col < w - 1:
+        dc = parabolic_offset(surface[row, col - 1], surface[row, col], surface[row, col + 1])
+    return row + dr, col + dc

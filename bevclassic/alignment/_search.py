@@ -1,0 +1,203 @@
+"""Shared geometry of the fine search: the 3x3 block, level canvases, rotated queries.
+
+Every aligner searches the ego position inside the 3x3 block of cells around the
+candidate cell (``SearchGrid.block_bounds``, clipped at the window edge, never
+rescaled). Map evidence comes from the window around the block; the parts of a
+canvas that fall outside the window are *unknown* and are filled with the class
+means of the known part, so they neither reward nor punish a placement.
+
+Canvases used here are all north-up :class:`~bevclassic.geometry.MapFrame` s (a
+rotated query canvas is a north-up frame centred on the ego), so a placement of a
+rotated query on a map canvas is a pure pixel shift, and the metric <-> pixel
+conversions stay in :mod:`bevclassic.geometry`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
+from ..grid import SearchGrid
+from ..raster import BEVRaster, MapRaster
+from ..stages import Candidate
+
+__all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
+           "rotated_canvas_frame", "rotate_query", "area_resize", "query_to_window_transform",
+           "common_classes"]
+
+
+@dataclass(frozen=True)
+class SearchRegion:
+    """Where the ego may be: the clipped block, in world metres, and the window it lies in."""
+
+    block: tuple[float, float, float, float]
+    window: MapFrame
+
+    def contains(self, xy, tol: float = 1e-6) -> np.ndarray:
+        xy = np.asarray(xy, float)
+        x0, y0, x1, y1 = self.block
+        return ((xy[..., 0] >= x0 - tol) & (xy[..., 0] <= x1 + tol)
+                & (xy[..., 1] >= y0 - tol) & (xy[..., 1] <= y1 + tol))
+
+
+def search_region(window: MapRaster, grid: SearchGrid, candidate: Candidate) -> SearchRegion:
+    """The 3x3 block around ``candidate.cell`` (clipped at the window edge)."""
+    row, col = candidate.cell
+    block = grid.block_bounds(int(row), int(col), radius=1)
+    wb = window.frame.bounds
+    # the grid may be a little larger than the map crop (crop snaps outwards); stay inside
+    block = (max(block[0], wb[0]), max(block[1], wb[1]), min(block[2], wb[2]), min(block[3], wb[3]))
+    if not (block[2] > block[0] and block[3] > block[1]):
+        raise ValueError(f"block of cell {candidate.cell} {block} does not overlap the window {wb}")
+    return SearchRegion(block, window.frame)
+
+
+def seed_headings(candidate: Candidate) -> list[float]:
+    """Heading seeds (radians) from a candidate: its pose yaw, then its alternatives."""
+    seeds: list[float] = []
+    if candidate.pose is not None:
+        seeds.append(float(candidate.pose.yaw))
+    for yaw, _score in candidate.headings:
+        yaw = float(yaw)
+        if all(abs(math.remainder(yaw - s, 2 * math.pi)) > math.radians(1.0) for s in seeds):
+            seeds.append(yaw)
+    return seeds
+
+
+def common_classes(query: BEVRaster, window: MapRaster) -> tuple[str, ...]:
+    """Classes present in both rasters, in the map's order."""
+    return tuple(c for c in window.classes if c in query.classes)
+
+
+def area_resize(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Area-average a (C, H, W) or (H, W) float stack to ``shape``.
+
+    ``cv2.resize`` maps canvas corners to corners, so a canvas of the same metric
+    extent at a coarser resolution keeps its geometry exactly.
+    """
+    import cv2
+
+    h, w = int(shape[0]), int(shape[1])
+    if stack.shape[-2:] == (h, w):
+        return stack.astype(np.float32, copy=False)
+    if stack.ndim == 2:
+        return cv2.resize(stack.astype(np.float32, copy=False), (w, h), interpolation=cv2.INTER_AREA)
+    return np.stack([cv2.resize(s.astype(np.float32, copy=False), (w, h), interpolation=cv2.INTER_AREA)
+                     for s in stack])
+
+
+def query_at(query: BEVRaster, classes: tuple[str, ...], resolution: float
+             ) -> tuple[np.ndarray, np.ndarray, EgoFrame]:
+    """The query's layers and validity at ``resolution`` (area-averaged).
+
+    Returns
+    -------
+    layers : (C, h, w) float32, class evidence averaged over the *valid* part of each
+        coarse pixel (0 where nothing is valid).
+    valid : (h, w) float32, the valid fraction of each coarse pixel.
+    frame : EgoFrame of the same metric extent at ``resolution``.
+    """
+    fh, fl = query.frame.extent_m
+    shape = (int(round(fh / resolution)), int(round(fl / resolution)))
+    if abs(shape[0] * resolution - fh) > 1e-6 or abs(shape[1] * resolution - fl) > 1e-6:
+        raise ValueError(f"query extent {fh} x {fl} m is not a whole number of {resolution} m pixels")
+    frame = EgoFrame(shape, resolution)
+    v = query.valid.astype(np.float32)
+    src = query.layers[[query.classes.index(c) for c in classes]]
+    lv = area_resize(src * v[None], shape)
+    vv = area_resize(v, shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        layers = np.where(vv[None] > 1e-6, lv / np.maximum(vv[None], 1e-6), 0.0).astype(np.float32)
+    return layers, vv, frame
+
+
+def snap_bounds(bounds, origin: tuple[float, float], resolution: float
+                ) -> tuple[float, float, float, float]:
+    """Grow ``bounds`` outwards to a grid of ``resolution`` anchored at ``origin``."""
+    ox, oy = origin
+    x0 = ox + math.floor((bounds[0] - ox) / resolution + 1e-6) * resolution
+    y0 = oy + math.floor((bounds[1] - oy) / resolution + 1e-6) * resolution
+    x1 = ox + math.ceil((bounds[2] - ox) / resolution - 1e-6) * resolution
+    y1 = oy + math.ceil((bounds[3] - oy) / resolution - 1e-6) * resolution
+    return (x0, y0, x1, y1)
+
+
+def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: float
+               ) -> tuple[np.ndarray, np.ndarray, MapFrame]:
+    """The map on a north-up canvas covering ``bounds`` at ``resolution``.
+
+    ``bounds`` is snapped outwards to the window's pixel grid at ``resolution``
+    (anchored at the window's south-west corner). Parts outside the window are
+    unknown: they are filled with each class' mean over the known part.
+
+    Returns
+    -------
+    layers : (C, H, W) float32 in [0, 1]
+    known : (H, W) bool, inside the window
+    frame : MapFrame of the canvas
+    """
+    wf = window.frame
+    origin = (wf.bounds[0], wf.bounds[1])
+    bounds = snap_bounds(bounds, origin, resolution)
+    frame = MapFrame(bounds, resolution)
+    # the same canvas at the window's own resolution, filled from the window crop
+    base = MapFrame(bounds, wf.resolution)
+    inter = (max(bounds[0], wf.bounds[0]), max(bounds[1], wf.bounds[1]),
+             min(bounds[2], wf.bounds[2]), min(bounds[3], wf.bounds[3]))
+    layers_base = np.zeros((len(classes),) + base.shape, np.float32)
+    known_base = np.zeros(base.shape, np.float32)
+    if inter[2] > inter[0] and inter[3] > inter[1]:
+        rs, cs, crop_frame = wf.crop_slices(inter)
+        idx = [window.classes.index(c) for c in classes]
+        src = window.layers[idx, rs, cs]
+        # where the crop sits inside the canvas (whole pixels: both share the window grid)
+        uv = base.to_pixel(np.array([[crop_frame.bounds[0], crop_frame.bounds[3]]]))[0]
+        c0, r0 = int(round(uv[0])), int(round(uv[1]))
+        h, w = src.shape[1:]
+        layers_base[:, r0:r0 + h, c0:c0 + w] = src
+        known_base[r0:r0 + h, c0:c0 + w] = 1.0
+    layers = area_resize(layers_base, frame.shape)
+    known = area_resize(known_base, frame.shape)
+    if np.any(known < 1.0):
+        inside = known > 0.5
+        means = (layers[:, inside].mean(axis=1) if np.any(inside)
+                 else np.zeros(len(classes), np.float32))
+        layers = layers + (1.0 - known)[None] * means[:, None, None]
+    return layers.astype(np.float32), known > 0.5, frame
+
+
+def rotated_canvas_frame(qframe: EgoFrame) -> MapFrame:
+    """A north-up canvas centred on the ego that holds the query at any heading.
+
+    Its side is an even number of pixels, so the ego sits on a pixel corner.
+    """
+    h, w = qframe.shape
+    side = int(math.ceil(math.hypot(h, w)))
+    side += side % 2
+    half = side * qframe.resolution / 2
+    return MapFrame((-half, -half, half, half), qframe.resolution)
+
+
+def rotate_query(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaw: float,
+                 canvas: MapFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The query drawn north-up at heading ``yaw`` on an ego-centred canvas.
+
+    Returns
+    -------
+    layers : (C, D, D) float32
+    mask : (D, D) float32, 1 where the query observed the ground, else 0
+    """
+    m = pixel_transform(canvas.pixel_from_world(), Pose2D(0.0, 0.0, yaw), qframe.pixel_from_ego())
+    out = warp_layers(np.concatenate([layers * valid[None], valid[None]]), m, canvas.shape)
+    v = out[-1]
+    mask = (v > 0.5).astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lay = np.where(mask[None] > 0, out[:-1] / np.maximum(v[None], 1e-6), 0.0)
+    return lay.astype(np.float32), mask
+
+
+def query_to_window_transform(query: BEVRaster, window: MapRaster, pose: Pose2D) -> np.ndarray:
+    """3x3 transform: query continuous pixels -> window continuous pixels, for ``pose``."""
+    return pixel_transform(window.frame.pixel_from_world(), pose, query.frame.pixel_from_ego())

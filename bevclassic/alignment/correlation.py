@@ -1,0 +1,303 @@
+"""Correlation aligner (the default): rotation sweep + masked multi-class NCC, coarse to fine.
+
+Level 0 (default 2 m/px) sweeps the headings -- all of them, or a span around the
+coarse stage's heading seeds -- and every ego position in the 3x3 block, by FFT.
+The best distinct peaks are then refined at the finer levels (default 1 m/px,
+then 0.5 m/px) in a small window of positions and headings around each, and the
+final peak is interpolated to sub-pixel position and sub-degree heading by
+parabolic fits.
+
+Confidence
+----------
+``confidence = clip((1 - second / best) / CONFIDENCE_SCALE, 0, 1)`` where ``best``
+is the level-0 score of the answer and ``second`` the best level-0 score outside
+its neighbourhood (farther than ``exclusion_m`` *or* more than ``exclusion_deg``
+away in heading): a unique peak gives 1, a tie (repeated road pattern, heading
+flip) gives 0. Answers with ``confidence >= CONFIDENCE_THRESHOLD`` are the ones to
+trust (see ``eval/results/alignment.md`` for the measured precision).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import MapFrame, Pose2D, wrap_angle
+from ..grid import SearchGrid
+from ..raster import BEVRaster, MapRaster
+from ..registry import register
+from ..stages import Alignment, Candidate
+from ._ncc import MapSpectrum, masked_ncc, parabolic_offset, subpixel_peak
+from ._search import (SearchRegion, common_classes, map_canvas, query_at, query_to_window_transform,
+                      rotate_query, rotated_canvas_frame, search_region, seed_headings)
+
+__all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
+           "correlation_search"]
+
+#: answers at or above this confidence are the trustworthy ones
+CONFIDENCE_THRESHOLD = 0.25
+#: relative margin ``1 - second / best`` that maps to confidence 1
+CONFIDENCE_SCALE = 0.3
+
+
+@dataclass(frozen=True)
+class Peak:
+    """One pose hypothesis of the search: world pose and its NCC score."""
+
+    pose: Pose2D
+    score: float
+
+
+@dataclass
+class _Level:
+    """A query prepared at one resolution: layers, validity and rotated canvas frame."""
+
+    resolution: float
+    layers: np.ndarray
+    valid: np.ndarray
+    qframe: object
+    canvas: MapFrame
+
+    @property
+    def half_m(self) -> float:
+        return (self.canvas.bounds[2] - self.canvas.bounds[0]) / 2
+
+
+def _prepare_level(query: BEVRaster, classes, resolution: float, weights: np.ndarray) -> _Level:
+    layers, valid, qframe = query_at(query, classes, resolution)
+    layers = layers * weights[:, None, None]
+    return _Level(resolution, layers, valid, qframe, rotated_canvas_frame(qframe))
+
+
+def _templates(level: _Level, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t, m = zip(*(rotate_query(level.layers, level.valid, level.qframe, float(y), level.canvas)
+                 for y in yaws))
+    return np.stack(t), np.stack(m)
+
+
+def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int) -> np.ndarray:
+    out = []
+    for s in range(0, len(yaws), batch):
+        t, m = _templates(level, yaws[s:s + batch])
+        out.append(masked_ncc(spec, t, m))
+    return np.concatenate(out)
+
+
+def _ego_world(canvas_frame: MapFrame, level: _Level, rows, cols) -> np.ndarray:
+    """World xy of the ego when the rotated query's top-left sits at canvas (row, col)."""
+    d = level.canvas.shape[0]
+    uv = np.stack([np.asarray(cols, float) + d / 2, np.asarray(rows, float) + d / 2], -1)
+    return canvas_frame.to_world(uv)
+
+
+def _search_canvas(window: MapRaster, classes, weights, level: _Level, center_bounds):
+    """Map canvas on which every ego position inside ``center_bounds`` is a valid placement."""
+    h = level.half_m
+    b = (center_bounds[0] - h, center_bounds[1] - h, center_bounds[2] + h, center_bounds[3] + h)
+    layers, _known, frame = map_canvas(window, classes, b, level.resolution)
+    return MapSpectrum(layers * weights[:, None, None], level.canvas.shape), frame
+
+
+def _circ_diff_deg(a, b):
+    return np.abs((np.asarray(a) - b + 180.0) % 360.0 - 180.0)
+
+
+def _pick_peaks(vol: np.ndarray, yaws_deg: np.ndarray, xy: np.ndarray, n: int,
+                exclusion_m: float, exclusion_deg: float) -> list[tuple[int, int, int, float]]:
+    """Greedy non-maximum suppression over (heading, row, col); returns n+1 picks at most
+    so the caller also sees the best score outside the first pick's neighbourhood."""
+    vol = vol.copy()
+    picks = []
+    for _ in range(n + 1):
+        idx = int(np.argmax(vol))
+        k, r, c = np.unravel_index(idx, vol.shape)
+        val = float(vol[k, r, c])
+        if not np.isfinite(val):
+            break
+        picks.append((int(k), int(r), int(c), val))
+        near_h = _circ_diff_deg(yaws_deg, yaws_deg[k]) < exclusion_deg
+        near_p = np.hypot(xy[..., 0] - xy[r, c, 0], xy[..., 1] - xy[r, c, 1]) < exclusion_m
+        sub = vol[near_h]
+        sub[:, near_p] = -np.inf
+        vol[near_h] = sub
+    return picks
+
+
+def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion, seeds: list[float],
+                       cfg: "CorrelationAligner.Config") -> tuple[Peak | None, float, float, dict]:
+    """Run the coarse-to-fine search; returns (best peak, level-0 best, level-0 second, debug)."""
+    classes = common_classes(query, window)
+    weights = np.array([float(cfg.class_weights.get(c, 1.0)) for c in classes], np.float32)
+    weights = np.sqrt(np.maximum(weights, 0.0))
+    levels = [_prepare_level(query, classes, r, weights) for r in cfg.resolutions]
+    steps = [float(s) for s in cfg.heading_steps_deg]
+
+    # -- level 0: all positions of the block, seeded or full heading sweep -----------------
+    lv0 = levels[0]
+    if seeds:
+        offs = np.arange(-cfg.seed_span_deg, cfg.seed_span_deg + 1e-9, steps[0])
+        yaws = np.unique(np.round(np.concatenate([math.degrees(s) + offs for s in seeds]) % 360.0, 6))
+    else:
+        yaws = np.arange(0.0, 360.0 - 1e-9, steps[0])
+    spec0, frame0 = _search_canvas(window, classes, weights, lv0, region.block)
+    vol = _surfaces(lv0, np.radians(yaws), spec0, cfg.batch)
+    oh, ow = vol.shape[1:]
+    rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
+    xy0 = _ego_world(frame0, lv0, rr, cc)
+    vol[:, ~region.contains(xy0)] = -np.inf
+    picks = _pick_peaks(vol, yaws, xy0, cfg.hypotheses, cfg.exclusion_m, cfg.exclusion_deg)
+    debug = {"level0_best_surface": np.max(vol, axis=0), "level0_yaws_deg": yaws}
+    if not picks:
+        return None, 0.0, 0.0, debug
+    best0 = picks[0][3]
+    hyps = picks[: cfg.hypotheses]
+
+    # -- finer levels: local search around each hypothesis ----------------------------------
+    # every hypothesis goes through the intermediate levels; only the best one through the last
+    states = [(float(yaws[k]), xy0[r, c], s0, s0) for k, r, c, s0 in hyps]
+    for li in range(1, len(levels)):
+        last = li == len(levels) - 1
+        if last:
+            states = [max(states, key=lambda st: st[2])]
+        states = [(*_refine(window, classes, weights, levels[li], region, yaw_deg, xy, steps[li],
+                            steps[li - 1], cfg.refine_radius_m[li - 1], cfg), s0)
+                  for yaw_deg, xy, _score, s0 in states]
+    yaw_deg, xy, score, s0 = max(states, key=lambda st: st[2])
+    peak = Peak(Pose2D(float(xy[0]), float(xy[1]), wrap_angle(math.radians(yaw_deg))), score)
+    # second peak: the best level-0 score outside the chosen answer's neighbourhood
+    second = 0.0
+    ans = peak.pose
+    for k, r, c, val in picks:
+        d = math.hypot(xy0[r, c, 0] - ans.x, xy0[r, c, 1] - ans.y)
+        dh = float(_circ_diff_deg(yaws[k], math.degrees(ans.yaw)))
+        if d >= cfg.exclusion_m or dh >= cfg.exclusion_deg:
+            second = max(second, val)
+    if len(picks) <= 1:
+        second = 0.0
+    return peak, max(s0, 1e-9), second, debug
+
+
+def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_deg: float, xy,
+            step: float, prev_step: float, radius: float, cfg):
+    """Local search at one level; returns (yaw_deg, xy, score) of the interpolated peak."""
+    # the previous level's interpolated heading is good to about half its step
+    n = max(1, int(math.ceil(0.5 * prev_step / step - 1e-9)))
+    center_b = (xy[0] - radius, xy[1] - radius, xy[0] + radius, xy[1] + radius)
+    spec, frame = _search_canvas(window, classes, weights, level, center_b)
+    cache: dict[float, np.ndarray] = {}
+    center = yaw_deg
+    for _attempt in range(3):
+        yaws = np.round(center + step * np.arange(-n, n + 1), 6)
+        todo = np.array([y for y in yaws if y not in cache])
+        if len(todo):
+            for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch)):
+                cache[float(y)] = s
+        vol = np.stack([cache[float(y)] for y in yaws])
+        oh, ow = vol.shape[1:]
+        rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
+        pos = _ego_world(frame, level, rr, cc)
+        bad = ~region.contains(pos) | (np.hypot(pos[..., 0] - xy[0], pos[..., 1] - xy[1]) > radius + 1e-6)
+        vol = np.where(bad[None], -np.inf, vol)
+        k, r, c = np.unravel_index(int(np.argmax(vol)), vol.shape)
+        if 0 < k < len(yaws) - 1:
+            break
+        center = float(yaws[k])  # the peak is at the edge of the sweep: move the sweep
+    per_yaw = vol.reshape(len(yaws), -1).max(axis=1)
+    dk = 0.0
+    if 0 < k < len(yaws) - 1:
+        dk = parabolic_offset(per_yaw[k - 1], per_yaw[k], per_yaw[k + 1])
+    surf = np.where(np.isfinite(vol[k]), vol[k], np.nanmin(np.where(np.isfinite(vol[k]), vol[k], np.inf)))
+    fr, fc = subpixel_peak(surf, int(r), int(c))
+    out_xy = _ego_world(frame, level, fr, fc)
+    return float(yaws[k] + dk * step), out_xy, float(vol[k, r, c])
+
+
+@register("aligner", "correlation")
+class CorrelationAligner:
+    """Rotation sweep + masked multi-class NCC, coarse to fine, sub-pixel and sub-degree."""
+
+    @dataclass
+    class Config:
+        #: metres per pixel of each level, coarse to fine (level 0 searches the whole block)
+        resolutions: tuple[float, ...] = (2.0, 1.0, 0.5)
+        #: heading step of each level, degrees
+        heading_steps_deg: tuple[float, ...] = (3.0, 1.0, 0.5)
+        #: +- span swept around each heading seed at level 0 (when the candidate has seeds)
+        seed_span_deg: float = 9.0
+        #: +- position window of each finer level around the previous estimate, metres
+        refine_radius_m: tuple[float, ...] = (4.0, 1.5)
+        #: distinct level-0 peaks refined at the finer levels
+        hypotheses: int = 3
+        #: a peak's neighbourhood for the second-peak ratio and the suppression of duplicates
+        exclusion_m: float = 6.0
+        exclusion_deg: float = 20.0
+        #: relative weight of each class in the joint NCC (missing = 1)
+        class_weights: dict = field(default_factory=dict)
+        #: decline queries with less observed area than this fraction
+        min_valid_fraction: float = 0.05
+        #: decline answers below this confidence (0 = return every answer, flagged by confidence)
+        min_confidence: float = 0.0
+        #: ignore the candidate's heading seeds and sweep all headings
+        ignore_seeds: bool = False
+        #: headings correlated per FFT batch (memory vs overhead)
+        batch: int = 12
+
+        def __post_init__(self):
+            n = len(self.resolutions)
+            if n < 1:
+                raise ValueError("resolutions must name at least one level")
+            if len(self.heading_steps_deg) != n:
+                raise ValueError(f"heading_steps_deg needs {n} values (one per level)")
+            if len(self.refine_radius_m) != n - 1:
+                raise ValueError(f"refine_radius_m needs {n - 1} values (one per finer level)")
+            if any(r <= 0 for r in self.resolutions) or any(s <= 0 for s in self.heading_steps_deg):
+                raise ValueError("resolutions and heading steps must be positive")
+            if self.hypotheses < 1 or self.batch < 1:
+                raise ValueError("hypotheses and batch must be >= 1")
+            for k, v in self.class_weights.items():
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+                    raise ValueError(f"class_weights[{k!r}] must be a number >= 0, got {v!r}")
+
+    def __init__(self, config: "CorrelationAligner.Config"):
+        self.config = config
+
+    def align(self, query: BEVRaster, window: MapRaster, grid: SearchGrid,
+              candidate: Candidate) -> Alignment:
+        cfg = self.config
+        t0 = time.process_time()
+        if not common_classes(query, window):
+            return Alignment.failed(f"query classes {query.classes} share none with the map's "
+                                    f"{window.classes}")
+        frac = float(query.valid.mean())
+        if frac < cfg.min_valid_fraction:
+            return Alignment.failed(f"query has {frac:.1%} observed pixels "
+                                    f"(< min_valid_fraction {cfg.min_valid_fraction:.1%})")
+        region = search_region(window, grid, candidate)
+        seeds = [] if cfg.ignore_seeds else seed_headings(candidate)
+        peak, best0, second, debug = correlation_search(query, window, region, seeds, cfg)
+        debug["process_time_s"] = time.process_time() - t0
+        if peak is None:
+            return Alignment.failed("no placement of the query inside the block", debug=debug)
+        conf = correlation_confidence(best0, second)
+        debug.update(level0_best=best0, level0_second=second, block=region.block, seeds=seeds)
+        transform = query_to_window_transform(query, window, peak.pose)
+        if peak.score <= 0.0:
+            return Alignment.failed(f"best correlation {peak.score:.3f} <= 0: the query does not "
+                                    "match the block", pose=peak.pose, confidence=0.0,
+                                    transform=transform, debug=debug)
+        if conf < cfg.min_confidence:
+            return Alignment.failed(f"ambiguous: confidence {conf:.2f} < min_confidence "
+                                    f"{cfg.min_confidence:.2f} (second peak {second:.3f} vs best "
+                                    f"{best0:.3f})", pose=peak.pose, confidence=conf,
+                                    transform=transform, debug=debug)
+        return Alignment(peak.pose, True, "", conf, 0, transform, debug)
+
+
+def correlation_confidence(best: float, second: float) -> float:
+    """Map the level-0 peak ratio to [0, 1] (see the module docstring)."""
+    if best <= 0:
+        return 0.0
+    return float(np.clip((1.0 - max(second, 0.0) / best) / CONFIDENCE_SCALE, 0.0, 1.0))
+
