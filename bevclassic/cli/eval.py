@@ -18,7 +18,8 @@ def add_arguments(p):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def print_table(rows, file=sys.stdout) -> None:
+def print_table(rows, file=None) -> None:
+    file = file or sys.stdout
     w = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"  {k:<{w}}  {v}", file=file)

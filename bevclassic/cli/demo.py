@@ -1,0 +1,63 @@
+"""``bevclassic demo --out runs/demo``: the whole job on an embedded synthetic town, no download.
+
+Generates a small synthetic town dataset (noisy perception), evaluates it with the
+default preset, prints a results table and writes pictures (plots + one
+field-debugging bundle). About a minute or two on 2 cores.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(p):
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.add_argument("--samples", type=int, default=40, help="synthetic samples (default 40)")
+    p.add_argument("--level", default="noisy", choices=("clean", "noisy", "hard"))
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--preset", default=None, help="preset (default: the default preset)")
+    p.add_argument("--fresh", action="store_true", help="delete OUT first (default: resume)")
+
+
+def run(args) -> int:
+    from ..dataset import Dataset
+    from ..debug import write_bundle
+    from ..evaluate import evaluate, run_summary
+    from ..localizer import Localizer
+    from ..presets import resolve
+    from .eval import print_table
+
+    if args.samples < 1 or args.workers < 1:
+        print("bevclassic demo: error: --samples and --workers must be >= 1", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    data = out / "data"
+    t0 = time.perf_counter()
+    if not (data / "samples.jsonl").is_file() or len(Dataset(data)) != args.samples:
+        from ..synth import write_dataset
+
+        if data.exists():
+            shutil.rmtree(data)
+        print(f"generating a synthetic town: {args.samples} samples, level {args.level} -> {data}")
+        write_dataset(data, seed=args.seed, samples=args.samples, level=args.level)
+    label, config = resolve(args.preset)
+    print(f"evaluating with preset '{label}' ({args.workers} worker(s)) -> {out / 'eval'}")
+    run_ = evaluate(data, out / "eval", config, label=label, workers=args.workers)
+    ds = Dataset(data)
+    first = ds.samples[0].id
+    bundle = write_bundle(ds, first, Localizer(config), out / "localize",
+                          config_record={"preset": label, "localizer": config})
+    print()
+    print(f"results ({time.perf_counter() - t0:.0f} s):")
+    print_table(run_summary(run_.metrics))
+    print()
+    print(f"report:    {out / 'eval' / 'report.md'}")
+    print(f"plots:     {', '.join(str(p) for p in run_.files if p.suffix == '.png')}")
+    print(f"debugging: {out / 'localize' / bundle['files']['composite']} (sample {first})")
+    return 0

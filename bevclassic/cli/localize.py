@@ -1,0 +1,51 @@
+"""``bevclassic localize DATASET --id ID --out DIR``: field-debugging bundle for one sample."""
+from __future__ import annotations
+
+import sys
+
+
+def add_arguments(p):
+    p.add_argument("dataset", help="dataset folder (format v1)")
+    p.add_argument("--id", required=True, dest="sample_id", help="sample id (from samples.jsonl)")
+    p.add_argument("--out", required=True, help="bundle folder (composite.png, bundle.json, ...)")
+    p.add_argument("--preset", default=None, help="preset name or JSON config file; default: fast")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value (repeatable)")
+
+
+def run(args) -> int:
+    from ..config import parse_overrides
+    from ..dataset import Dataset
+    from ..debug import write_bundle
+    from ..errors import ConfigError
+    from ..localizer import Localizer
+    from ..presets import resolve
+
+    try:
+        label, config = resolve(args.preset, parse_overrides(args.overrides))
+        loc = Localizer(config)
+    except ConfigError as e:
+        print(f"bevclassic localize: error: {e}", file=sys.stderr)
+        return 2
+    ds = Dataset(args.dataset)
+    try:
+        ds[args.sample_id]
+    except KeyError as e:
+        print(f"bevclassic localize: error: {e.args[0]}", file=sys.stderr)
+        return 1
+    b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
+    verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
+    print(f"{args.sample_id}: {verdict}")
+    if b["pose"]:
+        p = b["pose"]
+        print(f"  pose      x={p['x']:.2f} y={p['y']:.2f} yaw={p['yaw']:.4f} rad "
+              f"(confidence {b['confidence']:.2f})")
+    if b["truth"]:
+        t = b["truth"]
+        print(f"  truth     x={t['x']:.2f} y={t['y']:.2f} yaw={t['yaw']:.4f} rad")
+    if b["error"]:
+        print(f"  error     {b['error']['position_m']:.2f} m, {b['error']['heading_deg']:.2f} deg")
+    print(f"  top-1 cell {b['cell']} (truth cell {b['true_cell']})")
+    print(f"  timings   " + ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in b["timings_s"].items()))
+    print(f"  bundle    {args.out}/composite.png, {args.out}/bundle.json")
+    return 0

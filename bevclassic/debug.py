@@ -1,0 +1,323 @@
+"""Field-debugging bundle for one sample (``bevclassic localize``).
+
+Writes into a folder::
+
+    composite.png        everything below side by side, readable at a glance
+    query.png            the (fused) BEV query, forward up (unknown = dark blue)
+    window.png           the map window: grid, every cell's coarse score, the top
+                         candidates (numbered), the final pose (red arrow + query
+                         footprint) and the ground truth (green arrow) when known
+    overlay.png          the query projected onto the map at the final pose, around it
+    debug_<stage>_<key>.png   every 2D array the retriever / aligner put in its
+                         ``debug`` (score or correlation surfaces), as heat maps;
+                         feature matches (``matches`` with ``query_points`` /
+                         ``map_points``) drawn as lines when the aligner provides them
+    bundle.json          every number: config, truth, prediction, errors, cell scores,
+                         candidates, each alignment, timings, scalar debug values
+
+Pure numpy + OpenCV (no matplotlib), so it runs anywhere the pipeline runs.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .geometry import Pose2D, pixel_transform, warp_layers
+from .localizer import LocalizationResult, Localizer
+from .viz import colorize, save_rgb
+
+__all__ = ["write_bundle", "jsonable"]
+
+GREEN = (40, 220, 60)
+RED = (240, 40, 40)
+CYAN = (40, 200, 240)
+WHITE = (255, 255, 255)
+
+
+def jsonable(v: Any, *, max_array: int = 400) -> Any:
+    """Plain JSON value of ``v``; arrays larger than ``max_array`` become a summary."""
+    if isinstance(v, Pose2D):
+        return v.to_dict()
+    if isinstance(v, dict):
+        return {str(k): jsonable(x, max_array=max_array) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x, max_array=max_array) for x in v]
+    if isinstance(v, np.ndarray):
+        if v.size <= max_array:
+            return jsonable(v.tolist(), max_array=max_array)
+        finite = v[np.isfinite(v)] if v.dtype.kind == "f" else v.ravel()
+        return {"array_shape": list(v.shape), "dtype": str(v.dtype),
+                "min": float(finite.min()) if finite.size else None,
+                "max": float(finite.max()) if finite.size else None}
+    if isinstance(v, (np.floating, float)):
+        return None if not math.isfinite(float(v)) else float(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.bool_,)):
+        return bool(v)
+    if isinstance(v, (str, int, bool)) or v is None:
+        return v
+    if hasattr(v, "__dataclass_fields__"):
+        from .config import to_mapping
+
+        return jsonable(to_mapping(v), max_array=max_array)
+    return repr(v)
+
+
+def _heat(a: np.ndarray, size: int = 360) -> np.ndarray:
+    import cv2
+
+    a = np.asarray(a, float)
+    fin = np.isfinite(a)
+    img = np.zeros(a.shape, np.uint8)
+    if fin.any():
+        lo, hi = float(a[fin].min()), float(a[fin].max())
+        img[fin] = np.clip(255 * (a[fin] - lo) / max(hi - lo, 1e-12), 0, 255).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(img, cv2.COLORMAP_VIRIDIS), cv2.COLOR_BGR2RGB)
+    rgb[~fin] = (30, 30, 30)
+    scale = size / max(a.shape)
+    return cv2.resize(rgb, (max(1, round(a.shape[1] * scale)), max(1, round(a.shape[0] * scale))),
+                      interpolation=cv2.INTER_NEAREST)
+
+
+def _arrow(img, frame, pose: Pose2D, color, length_m: float, scale: float) -> None:
+    import cv2
+
+    tip = pose.transform(np.array([[length_m, 0.0]]))[0]
+    a = frame.to_pixel(pose.xy) * scale
+    b = frame.to_pixel(tip) * scale
+    cv2.arrowedLine(img, tuple(int(round(v)) for v in a), tuple(int(round(v)) for v in b), color, 2,
+                    tipLength=0.3)
+    cv2.circle(img, tuple(int(round(v)) for v in a), 4, color, -1)
+
+
+def _footprint(img, frame, pose: Pose2D, qframe, color, scale: float) -> None:
+    import cv2
+
+    fh, fw = qframe.extent_m
+    corners = np.array([[fh / 2, fw / 2], [fh / 2, -fw / 2], [-fh / 2, -fw / 2], [-fh / 2, fw / 2]])
+    px = frame.to_pixel(pose.transform(corners)) * scale
+    cv2.polylines(img, [np.round(px).astype(np.int32)], True, color, 1)
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    import cv2
+
+    bar = np.zeros((22, img.shape[1], 3), np.uint8)
+    cv2.putText(bar, text[:max(8, img.shape[1] // 7)], (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1,
+                cv2.LINE_AA)
+    return np.vstack([bar, img])
+
+
+def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | None, size: int = 800) -> np.ndarray:
+    import cv2
+
+    frame = window.frame
+    base = colorize(window.layers, window.classes)
+    scale = size / max(base.shape[:2])
+    img = cv2.resize(base, (round(base.shape[1] * scale), round(base.shape[0] * scale)),
+                     interpolation=cv2.INTER_AREA)
+    img = (0.6 * img).astype(np.uint8)  # darken the map so the annotations read
+    n = grid.cells
+    scores = np.asarray(result.retrieval.cell_scores, float)
+    fin = np.isfinite(scores)
+    lo, hi = (float(scores[fin].min()), float(scores[fin].max())) if fin.any() else (0.0, 1.0)
+    for r in range(n):
+        for c in range(n):
+            x0, y0, x1, y1 = grid.cell_bounds(r, c)
+            (u0, v0), (u1, v1) = frame.to_pixel(np.array([[x0, y1], [x1, y0]])) * scale
+            p0, p1 = (int(round(u0)), int(round(v0))), (int(round(u1)), int(round(v1)))
+            cv2.rectangle(img, p0, p1, (90, 90, 90), 1)
+            if fin[r, c]:
+                t = (scores[r, c] - lo) / max(hi - lo, 1e-12)
+                cv2.putText(img, f"{scores[r, c]:.2f}", (p0[0] + 3, p0[1] + 14), cv2.FONT_HERSHEY_SIMPLEX,
+                            0.36, (int(120 + 135 * t), int(120 + 135 * t), 255 - int(100 * t)), 1, cv2.LINE_AA)
+
+    def box(cell, color, inset, width):
+        x0, y0, x1, y1 = grid.cell_bounds(*cell)
+        (u0, v0), (u1, v1) = frame.to_pixel(np.array([[x0, y1], [x1, y0]])) * scale
+        cv2.rectangle(img, (int(u0) + inset, int(v0) + inset), (int(u1) - inset, int(v1) - inset), color, width)
+
+    for i, cand in enumerate(result.retrieval.candidates[:5]):
+        box(cand.cell, CYAN if i else RED, 2 + i, 1 if i else 2)
+        x0, y0, x1, y1 = grid.cell_bounds(*cand.cell)
+        u, v = frame.to_pixel(np.array([x1, y0])) * scale
+        cv2.putText(img, f"#{i + 1}", (int(u) - 22, int(v) - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    CYAN if i else RED, 1, cv2.LINE_AA)
+    if truth is not None and grid.contains(truth.xy):
+        box(grid.cell_of(truth.xy), GREEN, 5, 1)
+        _arrow(img, frame, truth, GREEN, 20.0, scale)
+    shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
+    if shown is not None and result.query is not None:
+        _footprint(img, frame, shown, result.query.frame, RED, scale)
+        _arrow(img, frame, shown, RED, 20.0, scale)
+    return img
+
+
+def _overlay(window, result: LocalizationResult, truth: Pose2D | None, half_m: float = 75.0) -> np.ndarray | None:
+    """Map around the final pose, with the query's classes projected on top in colour."""
+    import cv2
+
+    pose = result.pose
+    if pose is None or result.query is None:
+        return None
+    from .geometry import MapFrame
+
+    r = window.resolution
+    b = (pose.x - half_m, pose.y - half_m, pose.x + half_m, pose.y + half_m)
+    b = tuple(round(v / r) * r for v in b)
+    sub = MapFrame(b, r)
+    m_from_w = pixel_transform(sub.pixel_from_world(), Pose2D.identity(), window.frame.pixel_from_world())
+    mp = warp_layers(window.layers.astype(np.float32), m_from_w, sub.shape, interpolation="nearest")
+    q_to_sub = pixel_transform(sub.pixel_from_world(), pose, result.query.frame.pixel_from_ego())
+    ql = warp_layers(result.query.layers, q_to_sub, sub.shape, interpolation="nearest")
+    qv = warp_layers(result.query.valid.astype(np.float32), q_to_sub, sub.shape, interpolation="nearest") > 0.5
+    map_rgb = colorize(mp, window.classes).astype(np.float32)
+    q_rgb = colorize(ql, result.query.classes).astype(np.float32)
+    out = map_rgb * 0.45
+    out[qv] = 0.45 * map_rgb[qv] + 0.55 * q_rgb[qv]
+    img = np.clip(out, 0, 255).astype(np.uint8)
+    img = cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
+    if truth is not None:
+        _arrow(img, sub, truth, GREEN, 8.0, 2.0)
+    _arrow(img, sub, pose, RED, 8.0, 2.0)
+    return img
+
+
+def _matches_picture(debug: dict, result: LocalizationResult, window) -> np.ndarray | None:
+    """Feature matches as lines from query pixels (left) to map-window pixels (right)."""
+    import cv2
+
+    qp, mp = debug.get("query_points"), debug.get("map_points")
+    if qp is None or mp is None or result.query is None:
+        return None
+    qp, mp = np.asarray(qp, float).reshape(-1, 2), np.asarray(mp, float).reshape(-1, 2)
+    inl = np.asarray(debug.get("inlier_mask", np.ones(len(qp), bool)), bool).reshape(-1)
+    q = colorize(result.query.layers, result.query.classes, result.query.valid)
+    w = colorize(window.layers, window.classes)
+    h = max(q.shape[0], w.shape[0])
+    canvas = np.zeros((h, q.shape[1] + w.shape[1], 3), np.uint8)
+    canvas[:q.shape[0], :q.shape[1]] = q
+    canvas[:w.shape[0], q.shape[1]:] = w
+    for i, (a, b) in enumerate(zip(qp, mp)):
+        color = GREEN if i < len(inl) and inl[i] else (120, 60, 60)
+        cv2.line(canvas, (int(a[0]), int(a[1])), (int(b[0] + q.shape[1]), int(b[1])), color, 1, cv2.LINE_AA)
+    return canvas
+
+
+def _tile(images: list[np.ndarray], height: int = 420) -> np.ndarray:
+    import cv2
+
+    row = []
+    for img in images:
+        s = height / img.shape[0]
+        row.append(cv2.resize(img, (max(1, round(img.shape[1] * s)), height), interpolation=cv2.INTER_AREA))
+    gap = np.full((height, 6, 3), 255, np.uint8)
+    out = []
+    for i, r in enumerate(row):
+        out += ([gap] if i else []) + [r]
+    return np.hstack(out)
+
+
+def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path, *,
+                 config_record: dict | None = None) -> dict:
+    """Localize one sample and write its debugging bundle into ``out``.
+
+    Returns the bundle's JSON content (also written to ``out/bundle.json``).
+    """
+    import cv2
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sample = dataset[sample_id]
+    result = localizer.localize_sample(dataset, sample, reuse_window=False)
+    window, grid = dataset.load_window(sample)
+    truth = sample.pose
+    files: dict[str, str] = {}
+    panels: list[np.ndarray] = []
+
+    if result.query is not None:
+        q = colorize(result.query.layers, result.query.classes, result.query.valid)
+        q = cv2.resize(q, (q.shape[1] * 2, q.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
+        files["query"] = save_rgb(out / "query.png", q).name
+        panels.append(_label(q, f"query ({result.frames_used} frame(s)), forward up"))
+    wimg = _window_picture(window, grid, result, truth)
+    files["window"] = save_rgb(out / "window.png", wimg).name
+    panels.append(_label(wimg, "window: cell scores, #1 red, truth green"))
+    ov = _overlay(window, result, truth)
+    if ov is not None:
+        files["overlay"] = save_rgb(out / "overlay.png", ov).name
+        panels.append(_label(ov, "query at the final pose"))
+
+    debug_json: dict[str, Any] = {}
+    stage_debug = [("retrieval", result.retrieval.debug)]
+    for a in result.aligned:
+        stage_debug.append((f"align{a.rank + 1}", a.alignment.debug))
+    for stage, dbg in stage_debug:
+        scalars = {}
+        for key, val in (dbg or {}).items():
+            arr = val if isinstance(val, np.ndarray) else None
+            if arr is not None and arr.ndim == 2 and min(arr.shape) > 1 and arr.dtype.kind in "fiub":
+                img = _heat(arr.astype(float))
+                name = f"debug_{stage}_{key}.png"
+                files[f"{stage}.{key}"] = save_rgb(out / name, img).name
+                if len([p for p in panels]) < 6 and (stage == "retrieval" or
+                                                      (result.chosen is not None and
+                                                       stage == f"align{result.aligned[result.chosen].rank + 1}")):
+                    panels.append(_label(img, f"{stage}: {key}"))
+            else:
+                scalars[key] = jsonable(val)
+        m = _matches_picture(dbg or {}, result, window) if stage != "retrieval" else None
+        if m is not None:
+            files[f"{stage}.matches"] = save_rgb(out / f"debug_{stage}_matches.png", m).name
+        debug_json[stage] = scalars
+
+    err = None
+    if truth is not None and result.pose is not None:
+        err = {"position_m": result.pose.distance(truth),
+               "heading_deg": math.degrees(result.pose.yaw_error(truth))}
+    true_cell = grid.cell_of(truth.xy) if truth is not None and grid.contains(truth.xy) else None
+    bundle = {
+        "sample": sample_id,
+        "config": config_record if config_record is not None else localizer.config.to_mapping(),
+        "window": list(grid.window), "grid_cells": grid.cells,
+        "truth": truth.to_dict() if truth else None, "true_cell": list(true_cell) if true_cell else None,
+        "ok": result.ok, "reason": result.reason, "pose": result.pose.to_dict() if result.pose else None,
+        "confidence": result.confidence, "cell": list(result.cell) if result.cell else None,
+        "top1x1": bool(true_cell is not None and result.cell == true_cell),
+        "error": err, "frames_used": result.frames_used, "timings_s": result.timings,
+        "retrieval": {"ok": result.retrieval.ok, "reason": result.retrieval.reason,
+                      "margin": result.retrieval.margin,
+                      "cell_scores": jsonable(np.asarray(result.retrieval.cell_scores)),
+                      "candidates": [{"rank": i + 1, "cell": list(c.cell), "score": c.score,
+                                      "pose": c.pose.to_dict() if c.pose else None,
+                                      "headings_deg": [[math.degrees(h), s] for h, s in c.headings]}
+                                     for i, c in enumerate(result.retrieval.candidates)]},
+        "alignments": [{"rank": a.rank + 1, "cell": list(a.candidate.cell), "ok": a.alignment.ok,
+                        "reason": a.alignment.reason, "confidence": a.alignment.confidence,
+                        "inliers": a.alignment.inliers,
+                        "pose": a.alignment.pose.to_dict() if a.alignment.pose else None,
+                        "error_m": (a.alignment.pose.distance(truth)
+                                    if a.alignment.pose is not None and truth is not None else None),
+                        "transform": jsonable(a.alignment.transform), "seconds": a.seconds,
+                        "chosen": i == result.chosen}
+                       for i, a in enumerate(result.aligned)],
+        "debug": debug_json,
+        "files": files,
+    }
+    bundle = jsonable(bundle)
+    verdict = ("OK" if result.ok else "DECLINED") + (f", error {err['position_m']:.2f} m / "
+                                                      f"{err['heading_deg']:.1f} deg" if err else "")
+    comp = _tile(panels)
+    title = np.zeros((28, comp.shape[1], 3), np.uint8)
+    cv2.putText(title, f"{sample_id}: {verdict}; top-1 cell {result.cell} "
+                       f"(truth {true_cell}); confidence {result.confidence:.2f}",
+                (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, WHITE, 1, cv2.LINE_AA)
+    files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
+    bundle["files"] = files
+    (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n", encoding="utf-8")
+    return bundle
