@@ -137,22 +137,28 @@ class TrainingSet:
         cell, d2 = cell_targets(grid, item.xy)
         return Example(item.query, stack[:, rs, cs], cell, d2)
 
-    def draw(self, rng: np.random.Generator, *, windows_per_sample: int, max_offset_m: float,
-             augment_: bool) -> list[Example]:
-        """One epoch of examples, shuffled."""
+    def draw(self, rng: np.random.Generator, *, windows_per_sample: int, max_offset_m: float
+             ) -> list[tuple[_Item, tuple[float, float, float, float]]]:
+        """One epoch of (sample, window) pairs, shuffled; :meth:`example` makes each one."""
         out = []
         for item in self.items:
             frame = self.maps[item.map_key][1]
             size = (item.window[2] - item.window[0], item.window[3] - item.window[1])
             for j in range(windows_per_sample):
-                win = item.window if j == 0 else \
-                    random_window(item.xy, rng, frame=frame, size_m=size, max_offset_m=max_offset_m)
-                ex = self.example(item, win if win is not None else item.window)
-                if ex is None:
-                    continue
-                out.append(augment(ex, rng) if augment_ else ex)
+                win = None if j == 0 else random_window(item.xy, rng, frame=frame, size_m=size,
+                                                        max_offset_m=max_offset_m)
+                out.append((item, win if win is not None else item.window))
         order = rng.permutation(len(out))
         return [out[i] for i in order]
+
+    def batch(self, pairs, rng: np.random.Generator, *, augment_: bool) -> list[Example]:
+        """Examples of some (sample, window) pairs, augmented when ``augment_``."""
+        out = []
+        for item, win in pairs:
+            ex = self.example(item, win)
+            if ex is not None:
+                out.append(augment(ex, rng) if augment_ else ex)
+        return out
 
 
 def _clip(window, frame: MapFrame):
@@ -160,7 +166,7 @@ def _clip(window, frame: MapFrame):
     return (max(window[0], b[0]), max(window[1], b[1]), min(window[2], b[2]), min(window[3], b[3]))
 
 
-def _batches(examples: list[Example], size: int) -> Iterable[list[Example]]:
+def _batches(examples: list, size: int) -> Iterable[list]:
     for i in range(0, len(examples), size):
         yield examples[i:i + size]
 
@@ -222,14 +228,17 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
     for epoch in range(1, config.epochs + 1):
         t0 = time.perf_counter()
         model.train()
-        examples = data.draw(rng, windows_per_sample=config.windows_per_sample,
-                             max_offset_m=config.max_offset_m, augment_=config.augment)
-        batches = list(_batches(examples, config.batch_size))
+        pairs = data.draw(rng, windows_per_sample=config.windows_per_sample,
+                          max_offset_m=config.max_offset_m)
+        batches = list(_batches(pairs, config.batch_size))
         it = progress(batches, total=len(batches), desc=f"epoch {epoch}") if progress else batches
         losses, hits1, hits3, seen = [], 0, 0, 0
         for batch in it:
             if steps >= total_steps:
                 break
+            batch = data.batch(batch, rng, augment_=config.augment)
+            if not batch:
+                continue
             loss, outs = _batch_loss(model, batch, lambda_ce=config.lambda_ce, sigma_d=config.sigma_d)
             opt.zero_grad()
             loss.backward()
