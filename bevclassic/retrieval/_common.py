@@ -1,0 +1,201 @@
+"""What every retriever needs: score surfaces -> cells, peaks, headings, margin, index files.
+
+A *score surface* ``(h, w)`` holds one score per candidate ego position; position
+``(i, j)`` is the world point ``(x_min + j * res, y_max - i * res)`` of the search
+window (positions sit on the window's pixel corners, both edges included).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import wrap_angle
+from ..grid import SearchGrid
+from ..raster import BEVRaster
+
+__all__ = ["Positions", "cell_pool", "margin_of", "nms_peaks", "heading_modes", "parabola",
+           "save_npz", "load_npz", "valid_fraction"]
+
+
+@dataclass(frozen=True, eq=False)
+class Positions:
+    """Candidate ego positions of a window at one resolution and their cells.
+
+    Attributes
+    ----------
+    grid : SearchGrid
+    origin : (x, y) world metres of position (0, 0), the window's north-west corner
+        (snapped to the canvas pixels, so within a map pixel of it)
+    resolution : float, metres between neighbouring positions
+    shape : (h, w)
+    cell_rows : (h,) int, grid row of each position row
+    cell_cols : (w,) int, grid column of each position column
+    """
+
+    grid: SearchGrid
+    origin: tuple[float, float]
+    resolution: float
+    shape: tuple[int, int]
+    cell_rows: np.ndarray
+    cell_cols: np.ndarray
+
+    @classmethod
+    def of(cls, grid: SearchGrid, resolution: float, origin: tuple[float, float] | None = None) -> "Positions":
+        x0, y0, x1, y1 = grid.window
+        ox, oy = (x0, y1) if origin is None else (float(origin[0]), float(origin[1]))
+        h = int(math.floor((oy - y0) / resolution + 1e-6)) + 1
+        w = int(math.floor((x1 - ox) / resolution + 1e-6)) + 1
+        cw, ch = grid.cell_size
+        n = grid.cells
+        xs = ox + np.arange(w) * resolution
+        ys = oy - np.arange(h) * resolution
+        cols = np.clip(np.floor((xs - x0) / cw + 1e-9), 0, n - 1).astype(int)
+        rows = np.clip(np.floor((y1 - ys) / ch + 1e-9), 0, n - 1).astype(int)
+        return cls(grid, (ox, oy), float(resolution), (h, w), rows, cols)
+
+    def world(self, i, j) -> np.ndarray:
+        """World (x, y) of (possibly fractional) position indices."""
+        ox, oy = self.origin
+        return np.stack([ox + np.asarray(j, float) * self.resolution,
+                         oy - np.asarray(i, float) * self.resolution], -1)
+
+    def index_of(self, xy) -> tuple[int, int]:
+        """Nearest position (i, j) to a world point, clipped to the surface."""
+        ox, oy = self.origin
+        i = int(np.clip(round((oy - float(xy[1])) / self.resolution), 0, self.shape[0] - 1))
+        j = int(np.clip(round((float(xy[0]) - ox) / self.resolution), 0, self.shape[1] - 1))
+        return i, j
+
+    def cell(self, i: int, j: int) -> tuple[int, int]:
+        return (int(self.cell_rows[i]), int(self.cell_cols[j]))
+
+
+def cell_pool(surface: np.ndarray, pos: Positions) -> np.ndarray:
+    """Max of a (h, w) surface within each grid cell -> (n, n); -inf for cells without positions."""
+    n = pos.grid.cells
+    out = np.full((n, n), -np.inf)
+    r_starts = np.flatnonzero(np.r_[True, np.diff(pos.cell_rows) != 0])
+    c_starts = np.flatnonzero(np.r_[True, np.diff(pos.cell_cols) != 0])
+    pooled = np.maximum.reduceat(np.maximum.reduceat(surface, r_starts, axis=0), c_starts, axis=1)
+    out[np.ix_(pos.cell_rows[r_starts], pos.cell_cols[c_starts])] = pooled
+    return out
+
+
+def margin_of(cell_scores: np.ndarray, best: tuple[int, int]) -> float:
+    """``(best - best outside its 3x3 block) / |best|``, clipped to [0, 1]; 0 when undefined."""
+    s1 = float(cell_scores[best])
+    mask = np.ones(cell_scores.shape, bool)
+    r, c = best
+    mask[max(0, r - 1):r + 2, max(0, c - 1):c + 2] = False
+    rest = cell_scores[mask]
+    rest = rest[np.isfinite(rest)]
+    if not np.isfinite(s1) or s1 <= 0:
+        return 0.0
+    if rest.size == 0:
+        return 1.0
+    return float(np.clip((s1 - rest.max()) / abs(s1), 0.0, 1.0))
+
+
+def nms_peaks(surface: np.ndarray, k: int, radius: float) -> list[tuple[int, int]]:
+    """Up to ``k`` local maxima of a (h, w) surface, greedily, at least ``radius`` px apart."""
+    s = np.array(surface, np.float64, copy=True)
+    h, w = s.shape
+    rr = int(math.ceil(radius))
+    yy, xx = np.mgrid[-rr:rr + 1, -rr:rr + 1]
+    disc = yy ** 2 + xx ** 2 <= radius ** 2
+    out = []
+    for _ in range(k):
+        idx = int(np.argmax(s))
+        i, j = divmod(idx, w)
+        if not np.isfinite(s[i, j]):
+            break
+        out.append((i, j))
+        i0, i1, j0, j1 = max(0, i - rr), min(h, i + rr + 1), max(0, j - rr), min(w, j + rr + 1)
+        sub = disc[i0 - i + rr:i1 - i + rr, j0 - j + rr:j1 - j + rr]
+        s[i0:i1, j0:j1][sub] = -np.inf
+    return out
+
+
+def heading_modes(profile: np.ndarray, yaws: np.ndarray, k: int, *,
+                  min_separation: float) -> list[tuple[float, float]]:
+    """The ``k`` best circular local maxima of a score-vs-heading profile, best first.
+
+    ``yaws`` must be evenly spaced over the full circle. Modes closer than
+    ``min_separation`` radians to a better one are dropped.
+    """
+    p = np.asarray(profile, float)
+    is_max = (p >= np.roll(p, 1)) & (p >= np.roll(p, -1))
+    order = [int(i) for i in np.argsort(-p) if is_max[i]]
+    out: list[tuple[float, float]] = []
+    for i in order:
+        yaw = float(yaws[i])
+        if all(abs(wrap_angle(yaw - y)) >= min_separation for y, _ in out):
+            out.append((float(wrap_angle(yaw)), float(p[i])))
+        if len(out) == k:
+            break
+    return out
+
+
+def parabola(sm: float, s0: float, sp: float) -> float:
+    """Sub-sample offset in [-0.5, 0.5] of the peak of a parabola through three samples."""
+    den = sm - 2 * s0 + sp
+    if not (np.isfinite(sm) and np.isfinite(sp)) or den >= 0:
+        return 0.0
+    return float(np.clip(0.5 * (sm - sp) / den, -0.5, 0.5))
+
+
+def valid_fraction(query: BEVRaster) -> float:
+    return float(query.valid.mean()) if query.valid.size else 0.0
+
+
+# --- index files -----------------------------------------------------------------------
+def save_npz(path: str | Path, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+    """Write an index: JSON metadata plus named arrays, in one ``.npz``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {f"a_{k}": np.asarray(v) for k, v in arrays.items()}
+    payload["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    with open(path, "wb") as fh:
+        np.savez(fh, **payload)
+
+
+def load_npz(path: str | Path, method: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """Read an index written by :func:`save_npz`; the method name must match."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"index file not found: {path}", file=path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            arrays = {k[2:]: z[k] for k in z.files if k.startswith("a_")}
+    except (ValueError, KeyError, OSError, json.JSONDecodeError) as e:
+        raise InputError(f"not a retrieval index: {e}", file=path) from e
+    if meta.get("method") != method:
+        raise InputError(f"index was built by retriever '{meta.get('method')}', not '{method}'",
+                         file=path, key="method")
+    return meta, arrays
+
+
+def grid_meta(grid: SearchGrid) -> dict[str, Any]:
+    return {"window": list(grid.window), "cells": grid.cells}
+
+
+def grid_from_meta(meta: dict) -> SearchGrid:
+    return SearchGrid(tuple(meta["window"]), int(meta["cells"]))
+
+
+def yaw_grid(n: int) -> np.ndarray:
+    """``n`` evenly spaced headings over the circle, radians, starting at 0."""
+    return np.arange(n) * (2 * np.pi / n)
+
+
+def check_channels(index_channels: Sequence[str], mine: Sequence[str]) -> None:
+    if tuple(index_channels) != tuple(mine):
+        raise InputError(f"index was built for channels {list(index_channels)}, this retriever "
+                         f"uses {list(mine)}; rebuild it with prepare()", key="channels")

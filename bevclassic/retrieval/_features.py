@@ -1,0 +1,259 @@
+"""Feature channels shared by the retrievers: class groups, softened edges, pyramids.
+
+A *channel* is one layer the retrievers correlate: a class, a union of classes
+(``"ped_crossing+stop_line"``) or the softened boundary of one
+(``"edge:drivable_area"``). Map channels live on a north-up *canvas* (a
+:class:`~bevclassic.geometry.MapFrame` that covers the search window plus a border
+of half a template, so that every position inside the window can be scored).
+Query channels are rotated into north-up *templates* whose centre is the ego origin.
+
+Unknown query pixels never count as "no class": query channels are carried
+premultiplied by their validity weight ``w`` in [0, 1], and every correlation sums
+over ``w`` only.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError, InputError
+from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
+from ..raster import CLASSES, BEVRaster, MapRaster
+
+__all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapCanvas",
+           "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "templates", "disc_mask",
+           "template_size"]
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """One correlated channel: the union of ``classes``, or its boundary when ``edge``."""
+
+    name: str
+    classes: tuple[str, ...]
+    edge: bool
+    weight: float
+
+
+def parse_channels(weights: Mapping[str, float], *, where: str = "channels") -> tuple[ChannelSpec, ...]:
+    """Parse ``{"drivable_area": 1.0, "ped_crossing+stop_line": 1.0, "edge:drivable_area": .5}``.
+
+    Channels with weight 0 are dropped. Unknown class names or negative weights raise
+    :class:`~bevclassic.errors.ConfigError`.
+    """
+    specs = []
+    for name, weight in weights.items():
+        w = float(weight)
+        if not math.isfinite(w) or w < 0:
+            raise ConfigError(f"{where}.{name}: weight must be a finite number >= 0, got {weight!r}")
+        body = name[5:] if name.startswith("edge:") else name
+        classes = tuple(c.strip() for c in body.split("+"))
+        for c in classes:
+            if c not in CLASSES:
+                raise ConfigError(f"{where}.{name}: unknown class '{c}' (classes: {', '.join(CLASSES)})")
+        if w > 0:
+            specs.append(ChannelSpec(name, classes, name.startswith("edge:"), w))
+    if not specs:
+        raise ConfigError(f"{where}: at least one channel needs a positive weight")
+    return tuple(specs)
+
+
+def _union(layers: np.ndarray, classes: Sequence[str], wanted: Sequence[str]) -> np.ndarray:
+    out = np.zeros(layers.shape[1:], np.float32)
+    for c in wanted:
+        if c in classes:
+            np.maximum(out, layers[classes.index(c)], out=out)
+    return out
+
+
+def _soft_edge(a: np.ndarray, valid: np.ndarray | None, sigma_px: float) -> np.ndarray:
+    """Boundary band of a (H, W) class layer in [0, 1], softened by a Gaussian.
+
+    The interior of a large area carries no position signal; its boundary does.
+    Where ``valid`` is given, the border between observed and unknown pixels is not a
+    boundary of the class.
+    """
+    import cv2
+
+    k = np.ones((3, 3), np.uint8)
+    a8 = (a >= 0.5).astype(np.uint8)
+    band = (cv2.dilate(a8, k) - cv2.erode(a8, k)).astype(np.float32)
+    if valid is not None:
+        band *= cv2.erode(valid.astype(np.uint8), k).astype(np.float32)
+    if sigma_px > 0:
+        band = cv2.GaussianBlur(band, (0, 0), sigma_px)
+        band /= max(float(band.max()), 1e-6)
+    return band
+
+
+def channel_stack(layers: np.ndarray, classes: Sequence[str], specs: Sequence[ChannelSpec], *,
+                  resolution: float, edge_sigma_m: float, valid: np.ndarray | None = None) -> np.ndarray:
+    """(C, H, W) class layers -> (K, H, W) float32 channels in [0, 1]."""
+    classes = tuple(classes)
+    out = np.empty((len(specs),) + layers.shape[1:], np.float32)
+    for i, s in enumerate(specs):
+        u = _union(layers, classes, s.classes)
+        out[i] = _soft_edge(u, valid, edge_sigma_m / resolution) if s.edge else u
+    return out
+
+
+def block_mean(a: np.ndarray, f: int) -> np.ndarray:
+    """Mean over ``f x f`` blocks of the last two axes (their sizes must divide by ``f``)."""
+    a = np.asarray(a, np.float32)
+    if f == 1:
+        return a
+    h, w = a.shape[-2:]
+    if h % f or w % f:
+        raise ValueError(f"shape {(h, w)} does not divide by {f}")
+    out = np.zeros(a.shape[:-2] + (h // f, w // f), np.float32)
+    # f*f strided adds are several times faster than reshape(...).mean(axis=(-3, -1))
+    for di in range(f):
+        for dj in range(f):
+            out += a[..., di::f, dj::f]
+    out *= 1.0 / (f * f)
+    return out
+
+
+def _factor(coarse: float, fine: float, what: str) -> int:
+    f = coarse / fine
+    r = round(f)
+    if r < 1 or abs(f - r) > 1e-6:
+        raise InputError(f"{what}: {coarse} m/px is not a whole multiple of {fine} m/px")
+    return int(r)
+
+
+def template_size(resolution: float, radius_m: float) -> int:
+    """Even template side in pixels covering a disc of ``radius_m``."""
+    return 2 * int(math.ceil(radius_m / resolution - 1e-9))
+
+
+def disc_mask(size: int, resolution: float, radius_m: float) -> np.ndarray:
+    """(size, size) float32 1 inside the disc of ``radius_m`` around the canvas centre."""
+    c = (np.arange(size) + 0.5 - size / 2) * resolution
+    return (c[:, None] ** 2 + c[None, :] ** 2 <= radius_m ** 2 + 1e-9).astype(np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class MapCanvas:
+    """Map channels on a padded north-up canvas at one resolution.
+
+    Attributes
+    ----------
+    channels : (K, H, W) float32
+    frame : MapFrame
+        Geometry of the canvas; the window starts ``pad`` pixels in from every edge.
+    pad : int
+        Border in pixels (half a template plus any extra search margin).
+    """
+
+    channels: np.ndarray
+    frame: MapFrame
+    pad: int
+
+
+def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequence[ChannelSpec], *,
+               resolution: float, pad: int, edge_sigma_m: float) -> MapCanvas:
+    """Channels of ``window`` on a canvas covering ``window_bounds`` plus ``pad`` pixels.
+
+    Map outside the raster is treated as empty (no class). The canvas origin is the
+    window's north-west corner minus the border, snapped to the map's pixel grid.
+    """
+    f = _factor(resolution, window.resolution, "retrieval resolution")
+    x0, y0, x1, y1 = (float(v) for v in window_bounds)
+    res = window.resolution
+    ncols = int(math.ceil((x1 - x0) / resolution - 1e-6)) + 2 * pad
+    nrows = int(math.ceil((y1 - y0) / resolution - 1e-6)) + 2 * pad
+    # snap the canvas corner onto the map raster's pixel grid
+    mx0, _, _, my1 = window.frame.bounds
+    cx0 = mx0 + round((x0 - pad * resolution - mx0) / res) * res
+    cy1 = my1 + round((y1 + pad * resolution - my1) / res) * res
+    frame = MapFrame((cx0, cy1 - nrows * resolution, cx0 + ncols * resolution, cy1), resolution)
+    feats = channel_stack(window.layers.astype(np.float32), window.classes, specs,
+                          resolution=res, edge_sigma_m=edge_sigma_m)
+    fine = np.zeros((len(specs), nrows * f, ncols * f), np.float32)
+    # paste the raster into the fine canvas at its pixel offset
+    c_off = int(round((mx0 - cx0) / res))
+    r_off = int(round((cy1 - my1) / res))
+    H, W = feats.shape[1:]
+    r0, c0 = max(0, r_off), max(0, c_off)
+    r1, c1 = min(fine.shape[1], r_off + H), min(fine.shape[2], c_off + W)
+    if r1 > r0 and c1 > c0:
+        fine[:, r0:r1, c0:c1] = feats[:, r0 - r_off:r1 - r_off, c0 - c_off:c1 - c_off]
+    return MapCanvas(block_mean(fine, f), frame, pad)
+
+
+@dataclass(frozen=True, eq=False)
+class QueryPyramid:
+    """Query channels at one resolution, premultiplied by their validity weight.
+
+    Attributes
+    ----------
+    values : (K, h, w) float32, channel value x weight
+    weight : (h, w) float32 in [0, 1], fraction of observed pixels
+    frame : EgoFrame
+    """
+
+    values: np.ndarray
+    weight: np.ndarray
+    frame: EgoFrame
+
+
+def query_pyramid(query: BEVRaster, specs: Sequence[ChannelSpec], *, resolutions: Sequence[float],
+                  edge_sigma_m: float) -> tuple[QueryPyramid, ...]:
+    """Query channels area-averaged to each of ``resolutions`` (multiples of the query's)."""
+    h, w = query.shape
+    factors = [_factor(r, query.resolution, "query resolution") for r in resolutions]
+    for r, f in zip(resolutions, factors):
+        if h % f or w % f:
+            raise InputError(f"query shape {query.shape} does not divide into {r} m pixels")
+    valid = query.valid.astype(np.float32)
+    feats = channel_stack(query.layers, query.classes, specs, resolution=query.resolution,
+                          edge_sigma_m=edge_sigma_m, valid=query.valid) * valid
+    return tuple(QueryPyramid(block_mean(feats, f), block_mean(valid, f), EgoFrame((h // f, w // f), r))
+                 for r, f in zip(resolutions, factors))
+
+
+def channel_variance(q: QueryPyramid) -> np.ndarray:
+    """(K,) weighted per-pixel variance of each query channel over its observed support."""
+    n = float(q.weight.sum())
+    if n <= 0:
+        return np.zeros(q.values.shape[0])
+    mu = q.values.sum((1, 2), dtype=np.float64) / n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sq = np.where(q.weight > 1e-6, q.values.astype(np.float64) ** 2 / q.weight, 0.0).sum((1, 2))
+    return sq / n - mu ** 2
+
+
+def templates(q: QueryPyramid, yaws: Sequence[float], *, resolution: float, size: int,
+              radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate the query into north-up templates, one per heading hypothesis.
+
+    Parameters
+    ----------
+    q : QueryPyramid at ``resolution / s`` for an integer supersampling ``s >= 1``.
+    yaws : sequence of float, radians (world heading of the ego x axis).
+    resolution : float, metres per template pixel.
+    size : int, even template side; the ego origin sits at its centre.
+    radius_m : float, disc support (pixels farther than this get weight 0).
+
+    Returns
+    -------
+    values : (R, K, size, size) float32, premultiplied by the weight
+    weight : (R, size, size) float32
+    """
+    s = _factor(resolution, q.frame.resolution, "template resolution")
+    ext = size * resolution
+    tframe = MapFrame((-ext / 2, -ext / 2, ext / 2, ext / 2), resolution / s)
+    stack = np.concatenate([q.values, q.weight[None]], 0)
+    disc = disc_mask(size, resolution, radius_m)
+    vals = np.empty((len(yaws), q.values.shape[0], size, size), np.float32)
+    wts = np.empty((len(yaws), size, size), np.float32)
+    for i, yaw in enumerate(yaws):
+        m = pixel_transform(tframe.pixel_from_world(), Pose2D(0.0, 0.0, float(yaw)), q.frame.pixel_from_ego())
+        warped = block_mean(warp_layers(stack, m, tframe.shape, interpolation="linear"), s)
+        vals[i] = warped[:-1] * disc
+        wts[i] = warped[-1] * disc
+    return vals, wts

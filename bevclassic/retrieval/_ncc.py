@@ -1,0 +1,130 @@
+"""FFT correlation kernels: masked per-channel NCC (Padfield) and a linear matched filter.
+
+Shapes: ``R`` heading hypotheses, ``K`` channels, ``S x S`` templates, ``F = (Fh, Fw)``
+FFT size. A correlation output ``(oh, ow)`` at offset ``(i, j)`` puts the template's
+top-left corner on map pixel ``(i, j)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft as sfft
+
+__all__ = ["rspectrum", "template_spectrum", "masked_ncc", "combine", "matched_filter",
+           "local_normalize"]
+
+
+def rspectrum(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``rfft2`` of the last two axes zero-padded to ``shape`` (complex64)."""
+    return sfft.rfft2(np.asarray(stack, np.float32), s=shape, workers=1)
+
+
+def template_spectrum(t: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Conjugate spectrum of small templates padded to ``shape`` (cross-correlation).
+
+    Pads and transforms one axis at a time so the rows that are all zero are never
+    transformed (templates are much smaller than the canvas).
+    """
+    a = sfft.rfft(np.asarray(t, np.float32), n=shape[1], axis=-1, workers=1)
+    a = sfft.fft(a, n=shape[0], axis=-2, workers=1)
+    return np.conj(a, out=a)
+
+
+def _corr(tspec: np.ndarray, mspec: np.ndarray, shape, out) -> np.ndarray:
+    r = sfft.irfft2(tspec * mspec, s=shape, workers=1)
+    return r[..., :out[0], :out[1]]
+
+
+def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
+               fft_shape: tuple[int, int], out_shape: tuple[int, int],
+               min_var: float = 1e-4) -> np.ndarray:
+    """Per-channel normalized cross-correlation summed over the template's weight only.
+
+    ``NCC = (sum w q m - sum w q * sum w m / N) / sqrt(var_q * var_m)`` with every sum
+    taken over the weighted support ``w`` (Padfield, "Masked object registration in
+    the Fourier domain"), so unknown query pixels neither match nor mismatch.
+
+    Parameters
+    ----------
+    map_spec, map_sq_spec : complex, (K, Fh, Fw//2+1) or (R, K, Fh, Fw//2+1)
+        Spectra of the map channels and of their squares.
+    vals : (R, K, S, S) float32, template values premultiplied by ``wts``
+    wts : (R, S, S) or (R, K, S, S) float32, template weights in [0, 1] (shared by all
+        channels, or one per channel)
+    fft_shape, out_shape : FFT size and the number of valid offsets kept.
+    min_var : float
+        Per-pixel variance below which a channel is flat (NCC 0 there).
+
+    Returns
+    -------
+    (R, K, oh, ow) float32 NCC in [-1, 1].
+    """
+    w4 = wts if wts.ndim == 4 else wts[:, None]
+    n = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)  # (R, 1 or K)
+    sq = vals.sum((2, 3), dtype=np.float64)  # (R, K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        qsq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).sum((2, 3), dtype=np.float64)
+    var_q = qsq - sq ** 2 / n  # (R, K), N x variance
+    tv = template_spectrum(vals, fft_shape)
+    tw = template_spectrum(w4, fft_shape)
+    a = _corr(tv, map_spec, fft_shape, out_shape)
+    b = _corr(tw, map_spec, fft_shape, out_shape)
+    b2 = _corr(tw, map_sq_spec, fft_shape, out_shape)
+    nn = n[..., None, None].astype(np.float32)
+    num = a - (sq / n).astype(np.float32)[..., None, None] * b
+    var_m = b2 - b * b / nn
+    vq = var_q.astype(np.float32)[..., None, None]
+    ok = (var_m > min_var * nn) & (vq > min_var * nn)
+    den = np.sqrt(np.maximum(var_m, 1e-12) * np.maximum(vq, 1e-12))
+    return np.where(ok, num / den, 0.0).astype(np.float32)
+
+
+def combine(ncc: np.ndarray, weights: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Weighted mean over the channel axis (axis 1) of the active channels."""
+    w = np.where(active, weights, 0.0).astype(np.float32)
+    s = float(w.sum())
+    if s <= 0:
+        return np.zeros(ncc.shape[:1] + ncc.shape[2:], np.float32)
+    return np.tensordot(ncc, w / s, axes=([1], [0])).astype(np.float32)
+
+
+def local_normalize(channels: np.ndarray, disc: np.ndarray, *, floor: float) -> np.ndarray:
+    """Whiten map channels by their mean and std over a disc around each pixel.
+
+    A query-independent stand-in for the map half of NCC that lets the coarse stage
+    sum all channels before one inverse FFT.
+    """
+    from scipy.signal import fftconvolve
+
+    k = disc / disc.sum()
+    out = np.empty_like(channels)
+    for i, c in enumerate(channels):
+        mu = fftconvolve(c, k, mode="same")
+        var = fftconvolve(c * c, k, mode="same") - mu * mu
+        out[i] = (c - mu) / np.sqrt(np.maximum(var, floor ** 2))
+    return out.astype(np.float32)
+
+
+def matched_filter(map_hat_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, weights: np.ndarray,
+                   active: np.ndarray, *, fft_shape, out_shape) -> np.ndarray:
+    """Coarse score: zero-mean, unit-variance query channels against whitened map channels.
+
+    The query is normalized per channel and heading over its own weighted support; the
+    channels are combined in the Fourier domain, so each heading costs one inverse FFT.
+
+    Returns
+    -------
+    (R, oh, ow) float32, roughly NCC-scaled.
+    """
+    w = wts.astype(np.float64)
+    n = np.maximum(w.sum((1, 2)), 1e-9)[:, None]
+    mu = vals.sum((2, 3), dtype=np.float64) / n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        qsq = np.where(w[:, None] > 1e-6, vals.astype(np.float64) ** 2 / w[:, None], 0.0).sum((2, 3))
+    sd = np.sqrt(np.maximum(qsq / n - mu ** 2, 1e-12))
+    cw = np.where(active, weights, 0.0)
+    cw = cw / max(cw.sum(), 1e-12)
+    scale = (cw[None, :] / (sd * n)).astype(np.float32)  # (R, K)
+    q = (vals - mu[..., None, None].astype(np.float32) * wts[:, None]) * scale[..., None, None]
+    spec = template_spectrum(q, fft_shape)
+    total = np.einsum("rkij,kij->rij", spec, map_hat_spec)
+    return sfft.irfft2(total, s=fft_shape, workers=1)[:, :out_shape[0], :out_shape[1]].astype(np.float32)

@@ -1,0 +1,210 @@
+"""Exhaustive masked correlation: every heading x every position of the window (the ceiling).
+
+For each of ``rotations`` headings the query is rotated into a north-up template and
+correlated with the whole map window by FFT. The score is a class-weighted mean of
+per-channel normalized cross-correlations summed over the query's *observed* pixels
+only (masked NCC, Padfield 2012), so unknown pixels never count as "no road". Scores
+are pooled per grid cell with the max. It is the accuracy ceiling of the correlation
+family and is slow on purpose; :mod:`bevclassic.retrieval.pyramid` is the fast one.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..config import to_mapping
+from ..grid import SearchGrid
+from ..raster import BEVRaster, MapRaster
+from ..registry import register
+from ..stages import Candidate, Retrieval
+from ..geometry import MapFrame, Pose2D, wrap_angle
+from . import _common as C
+from . import _features as F
+from ._ncc import combine, masked_ncc, rspectrum
+
+__all__ = ["CorrelationRetriever", "CorrelationIndex", "default_channels", "build_candidates"]
+
+
+def default_channels() -> dict[str, float]:
+    """Class weights: boundaries and rare markings carry more position signal than area."""
+    return {"drivable_area": 1.0, "edge:drivable_area": 1.0, "walkway": 0.7,
+            "ped_crossing+stop_line": 1.0, "divider": 0.7, "carpark_area": 0.5}
+
+
+@dataclass(frozen=True, eq=False)
+class CorrelationIndex:
+    """What :class:`CorrelationRetriever` precomputes per map window (picklable).
+
+    Attributes
+    ----------
+    grid : SearchGrid
+    channels : tuple of str, channel names (in order)
+    canvas : (K, H, W) float32 map channels on the padded canvas
+    frame : MapFrame of the canvas
+    pad : int, border pixels (half a template)
+    spec, spec_sq : complex64 spectra of the channels and their squares
+    """
+
+    grid: SearchGrid
+    channels: tuple[str, ...]
+    canvas: np.ndarray
+    frame: MapFrame
+    pad: int
+    spec: np.ndarray = field(repr=False)
+    spec_sq: np.ndarray = field(repr=False)
+
+    method = "correlation"
+
+    @property
+    def fft_shape(self) -> tuple[int, int]:
+        return self.canvas.shape[1:]
+
+    @property
+    def positions(self) -> C.Positions:
+        r = self.frame.resolution
+        origin = (self.frame.bounds[0] + self.pad * r, self.frame.bounds[3] - self.pad * r)
+        return C.Positions.of(self.grid, r, origin)
+
+    @classmethod
+    def build(cls, grid: SearchGrid, specs, canvas: F.MapCanvas) -> "CorrelationIndex":
+        shape = canvas.channels.shape[1:]
+        return cls(grid, tuple(s.name for s in specs), canvas.channels, canvas.frame, canvas.pad,
+                   rspectrum(canvas.channels, shape), rspectrum(canvas.channels ** 2, shape))
+
+    def save(self, path: str | Path) -> None:
+        meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
+                "bounds": list(self.frame.bounds), "resolution": self.frame.resolution, "pad": self.pad}
+        C.save_npz(path, meta, {"canvas": self.canvas})
+
+    @classmethod
+    def load(cls, path: str | Path) -> "CorrelationIndex":
+        meta, arrays = C.load_npz(path, cls.method)
+        canvas = F.MapCanvas(arrays["canvas"], MapFrame(tuple(meta["bounds"]), meta["resolution"]),
+                             int(meta["pad"]))
+        specs = [F.ChannelSpec(n, (), False, 1.0) for n in meta["channels"]]
+        return cls.build(C.grid_from_meta(meta["grid"]), specs, canvas)
+
+
+def build_candidates(entries, cell_scores: np.ndarray, *, max_candidates: int, debug: dict) -> Retrieval:
+    """Assemble a :class:`Retrieval` from per-cell best hypotheses.
+
+    ``entries``: iterable of ``(cell, score, x, y, yaw, headings)``, any order, at most
+    one per cell.
+    """
+    entries = sorted(entries, key=lambda e: -e[1])[:max_candidates]
+    cands = tuple(Candidate(cell=e[0], score=float(e[1]), pose=Pose2D(e[2], e[3], wrap_angle(e[4])),
+                            headings=tuple((float(wrap_angle(y)), float(s)) for y, s in e[5]))
+                  for e in entries)
+    if not cands:
+        return Retrieval((), cell_scores, 0.0, False, "no candidate position scored", debug)
+    return Retrieval(cands, cell_scores, C.margin_of(cell_scores, cands[0].cell), True, "", debug)
+
+
+@register("retriever", "correlation")
+class CorrelationRetriever:
+    """Exhaustive rotation x translation masked NCC over the whole window (accuracy ceiling)."""
+
+    @dataclass
+    class Config:
+        #: metres per pixel of the correlation (a multiple of twice the query resolution)
+        resolution: float = 2.0
+        #: heading hypotheses over 360 degrees
+        rotations: int = 72
+        #: channel -> weight; "a+b" is a union of classes, "edge:a" the softened boundary of a
+        channels: dict[str, float] = field(default_factory=default_channels)
+        #: Gaussian softening of boundary channels, metres
+        edge_sigma_m: float = 1.0
+        #: disc of the query that is correlated, metres (the query's half extent)
+        radius_m: float = 50.0
+        #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
+        supersample: int = 1
+        #: below this fraction of observed query pixels the retrieval declines
+        min_valid_fraction: float = 0.02
+        max_candidates: int = 10
+        headings_per_candidate: int = 3
+        heading_separation_deg: float = 30.0
+        #: headings correlated per batch (bounds memory)
+        rotation_chunk: int = 8
+
+        def __post_init__(self):
+            if self.rotations < 4:
+                raise ValueError(f"rotations must be >= 4, got {self.rotations}")
+            if not (self.resolution > 0 and self.radius_m > 0):
+                raise ValueError("resolution and radius_m must be positive")
+            for name in ("max_candidates", "headings_per_candidate", "rotation_chunk", "supersample"):
+                if getattr(self, name) < 1:
+                    raise ValueError(f"{name} must be >= 1")
+
+    def __init__(self, config: "CorrelationRetriever.Config | None" = None):
+        self.config = config or self.Config()
+        self.specs = F.parse_channels(self.config.channels, where="retriever[correlation].channels")
+
+    def prepare(self, window: MapRaster, grid: SearchGrid) -> CorrelationIndex:
+        """Channels of ``window`` on a canvas padded by half a template, and their spectra."""
+        cfg = self.config
+        size = F.template_size(cfg.resolution, cfg.radius_m)
+        canvas = F.map_canvas(window, grid.window, self.specs, resolution=cfg.resolution,
+                              pad=size // 2, edge_sigma_m=cfg.edge_sigma_m)
+        return CorrelationIndex.build(grid, self.specs, canvas)
+
+    def score_volume(self, query: BEVRaster, index: CorrelationIndex) -> tuple[np.ndarray, np.ndarray]:
+        """(R, h, w) combined NCC for every heading and position, and the (R,) headings."""
+        cfg = self.config
+        (q,) = F.query_pyramid(query, self.specs, resolutions=[cfg.resolution / cfg.supersample],
+                               edge_sigma_m=cfg.edge_sigma_m)
+        active = F.channel_variance(q) > 1e-3
+        weights = np.array([s.weight for s in self.specs])
+        size = F.template_size(cfg.resolution, cfg.radius_m)
+        pos = index.positions
+        yaws = C.yaw_grid(cfg.rotations)
+        vol = np.empty((len(yaws),) + pos.shape, np.float32)
+        for k in range(0, len(yaws), cfg.rotation_chunk):
+            ys = yaws[k:k + cfg.rotation_chunk]
+            vals, wts = F.templates(q, ys, resolution=cfg.resolution, size=size, radius_m=cfg.radius_m)
+            ncc = masked_ncc(index.spec, index.spec_sq, vals, wts, fft_shape=index.fft_shape,
+                             out_shape=pos.shape)
+            vol[k:k + len(ys)] = combine(ncc, weights, active)
+        return vol, yaws
+
+    def retrieve(self, query: BEVRaster, index: CorrelationIndex) -> Retrieval:
+        cfg = self.config
+        C.check_channels(index.channels, [s.name for s in self.specs])
+        n = index.grid.cells
+        if C.valid_fraction(query) < cfg.min_valid_fraction:
+            return Retrieval.failed("query has (almost) no valid pixels", n)
+        vol, yaws = self.score_volume(query, index)
+        if not np.any(vol):
+            return Retrieval.failed("query has no structure inside its valid area", n)
+        pos = index.positions
+        surface = vol.max(0)
+        best_rot = vol.argmax(0)
+        cells = C.cell_pool(surface, pos)
+        order = np.argsort(-cells, axis=None)[:cfg.max_candidates]
+        sep = math.radians(cfg.heading_separation_deg)
+        step = 2 * math.pi / len(yaws)
+        entries = []
+        for flat in order:
+            r, c = divmod(int(flat), n)
+            if not np.isfinite(cells[r, c]):
+                continue
+            ii = np.flatnonzero(pos.cell_rows == r)
+            jj = np.flatnonzero(pos.cell_cols == c)
+            sub = surface[np.ix_(ii, jj)]
+            a, b = divmod(int(np.argmax(sub)), sub.shape[1])
+            i, j = int(ii[a]), int(jj[b])
+            k = int(best_rot[i, j])
+            sl = vol[k]
+            di = C.parabola(sl[i - 1, j], sl[i, j], sl[i + 1, j]) if 0 < i < pos.shape[0] - 1 else 0.0
+            dj = C.parabola(sl[i, j - 1], sl[i, j], sl[i, j + 1]) if 0 < j < pos.shape[1] - 1 else 0.0
+            prof = vol[:, i, j]
+            dk = C.parabola(prof[k - 1], prof[k], prof[(k + 1) % len(yaws)])
+            x, y = pos.world(i + di, j + dj)
+            yaw = yaws[k] + dk * step
+            heads = C.heading_modes(prof, yaws, cfg.headings_per_candidate, min_separation=sep)
+            heads = [(yaw, float(prof[k]))] + [h for h in heads[1:]]
+            entries.append(((r, c), float(cells[r, c]), float(x), float(y), float(yaw), heads))
+        debug = {"surface": surface, "resolution": pos.resolution}
+        return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)

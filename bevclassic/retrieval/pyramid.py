@@ -1,0 +1,286 @@
+"""Coarse-to-fine correlation: cheap exhaustive search, then exact masked NCC on a few peaks.
+
+1. **Coarse** (default 4 m/px, 36 headings): every heading x every position of the
+   window, scored by a linear matched filter: the query is made zero-mean and
+   unit-variance per channel over its observed pixels, the map channels are
+   whitened once per window by their local mean and spread
+   (:func:`~bevclassic.retrieval._ncc.local_normalize`), and all channels are summed
+   in the Fourier domain, so a heading costs one inverse FFT.
+2. **Peaks**: the best ``peaks`` positions of the max-over-heading surface, at least
+   ``nms_radius_m`` apart, each with its ``headings_per_peak`` best headings (a
+   symmetric junction keeps both of its 180 / 90 deg readings).
+3. **Fine** (default 2 m/px): for every (peak, heading) pair, the exact per-channel
+   masked NCC of :mod:`~bevclassic.retrieval.correlation` over +-``fine_search_m``
+   and +-``fine_span_deg`` around it, batched into one FFT call; sub-pixel and
+   sub-step peaks by parabola.
+
+Grid cells holding a refined hypothesis get its fine score; the other cells get
+their coarse score mapped onto the fine scale by a least-squares line through the
+refined peaks and kept below the lowest refined score (they were ranked lower), so
+``cell_scores`` and ``margin`` stay comparable between cells.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.fft as sfft
+
+from ..geometry import MapFrame
+from ..grid import SearchGrid
+from ..raster import BEVRaster, MapRaster
+from ..registry import register
+from ..stages import Retrieval
+from . import _common as C
+from . import _features as F
+from ._ncc import combine, local_normalize, masked_ncc, matched_filter, rspectrum
+from .correlation import build_candidates, default_channels
+
+__all__ = ["PyramidRetriever", "PyramidIndex"]
+
+
+@dataclass(frozen=True, eq=False)
+class PyramidIndex:
+    """What :class:`PyramidRetriever` precomputes per map window (picklable).
+
+    Attributes
+    ----------
+    grid : SearchGrid
+    channels : tuple of str
+    coarse : (K, Hc, Wc) float32 whitened map channels on the coarse canvas
+    coarse_frame : MapFrame, coarse_pad : int
+    fine : (K, Hf, Wf) float32 map channels on the fine canvas
+    fine_frame : MapFrame, fine_pad : int
+        The fine canvas is padded by half a template plus ``fine_extra`` pixels.
+    fine_extra : int
+    coarse_spec : complex64 spectrum of ``coarse``
+    """
+
+    grid: SearchGrid
+    channels: tuple[str, ...]
+    coarse: np.ndarray
+    coarse_frame: MapFrame
+    coarse_pad: int
+    fine: np.ndarray
+    fine_frame: MapFrame
+    fine_pad: int
+    fine_extra: int
+    coarse_spec: np.ndarray = field(repr=False)
+
+    method = "pyramid"
+
+    @classmethod
+    def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine, fine_frame, fine_pad,
+              fine_extra) -> "PyramidIndex":
+        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, fine_frame, fine_pad,
+                   fine_extra, rspectrum(coarse, coarse.shape[1:]))
+
+    def positions(self, level: str) -> C.Positions:
+        frame, pad = (self.coarse_frame, self.coarse_pad) if level == "coarse" else \
+            (self.fine_frame, self.fine_pad)
+        r = frame.resolution
+        return C.Positions.of(self.grid, r, (frame.bounds[0] + pad * r, frame.bounds[3] - pad * r))
+
+    def save(self, path: str | Path) -> None:
+        meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
+                "coarse_bounds": list(self.coarse_frame.bounds), "coarse_res": self.coarse_frame.resolution,
+                "coarse_pad": self.coarse_pad, "fine_bounds": list(self.fine_frame.bounds),
+                "fine_res": self.fine_frame.resolution, "fine_pad": self.fine_pad,
+                "fine_extra": self.fine_extra}
+        C.save_npz(path, meta, {"coarse": self.coarse, "fine": self.fine})
+
+    @classmethod
+    def load(cls, path: str | Path) -> "PyramidIndex":
+        meta, a = C.load_npz(path, cls.method)
+        return cls.build(C.grid_from_meta(meta["grid"]), meta["channels"], a["coarse"],
+                         MapFrame(tuple(meta["coarse_bounds"]), meta["coarse_res"]), int(meta["coarse_pad"]),
+                         a["fine"], MapFrame(tuple(meta["fine_bounds"]), meta["fine_res"]),
+                         int(meta["fine_pad"]), int(meta["fine_extra"]))
+
+
+@register("retriever", "pyramid")
+class PyramidRetriever:
+    """Coarse exhaustive matched filter -> ~15 peaks -> exact masked NCC locally (the default)."""
+
+    @dataclass
+    class Config:
+        coarse_resolution: float = 4.0
+        coarse_rotations: int = 36
+        fine_resolution: float = 2.0
+        #: fine headings: +-fine_span_deg around each coarse heading in fine_step_deg steps
+        fine_span_deg: float = 5.0
+        fine_step_deg: float = 2.5
+        #: fine translation search, +- metres around each coarse peak
+        fine_search_m: float = 4.0
+        peaks: int = 15
+        nms_radius_m: float = 16.0
+        headings_per_peak: int = 2
+        heading_separation_deg: float = 30.0
+        #: most (peak, heading) pairs refined, best coarse scores first
+        max_pairs: int = 16
+        channels: dict[str, float] = field(default_factory=default_channels)
+        edge_sigma_m: float = 1.0
+        radius_m: float = 50.0
+        #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
+        supersample: int = 1
+        #: floor of the local map spread in the coarse whitening (avoids amplifying noise)
+        whiten_floor: float = 0.05
+        min_valid_fraction: float = 0.02
+        max_candidates: int = 10
+
+        def __post_init__(self):
+            if self.coarse_rotations < 4:
+                raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
+            for name in ("coarse_resolution", "fine_resolution", "radius_m", "fine_step_deg"):
+                if not getattr(self, name) > 0:
+                    raise ValueError(f"{name} must be positive")
+            if self.fine_span_deg < 0 or self.fine_search_m < 0:
+                raise ValueError("fine_span_deg and fine_search_m must be >= 0")
+            for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
+                if getattr(self, name) < 1:
+                    raise ValueError(f"{name} must be >= 1")
+
+    def __init__(self, config: "PyramidRetriever.Config | None" = None):
+        self.config = config or self.Config()
+        self.specs = F.parse_channels(self.config.channels, where="retriever[pyramid].channels")
+
+    # -- index ---------------------------------------------------------------------------
+    def prepare(self, window: MapRaster, grid: SearchGrid) -> PyramidIndex:
+        cfg = self.config
+        sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+        coarse = F.map_canvas(window, grid.window, self.specs, resolution=cfg.coarse_resolution,
+                              pad=sc // 2, edge_sigma_m=cfg.edge_sigma_m)
+        disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
+        white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor)
+        sf = F.template_size(cfg.fine_resolution, cfg.radius_m)
+        extra = int(math.ceil(cfg.fine_search_m / cfg.fine_resolution)) + 1
+        fine = F.map_canvas(window, grid.window, self.specs, resolution=cfg.fine_resolution,
+                            pad=sf // 2 + extra, edge_sigma_m=cfg.edge_sigma_m)
+        return PyramidIndex.build(grid, [s.name for s in self.specs], white, coarse.frame, coarse.pad,
+                                  fine.channels, fine.frame, fine.pad, extra)
+
+    # -- query ---------------------------------------------------------------------------
+    def retrieve(self, query: BEVRaster, index: PyramidIndex) -> Retrieval:
+        cfg = self.config
+        C.check_channels(index.channels, [s.name for s in self.specs])
+        n = index.grid.cells
+        if C.valid_fraction(query) < cfg.min_valid_fraction:
+            return Retrieval.failed("query has (almost) no valid pixels", n)
+        qc, qf = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m,
+                                 resolutions=[cfg.coarse_resolution / cfg.supersample,
+                                              cfg.fine_resolution / cfg.supersample])
+        active = F.channel_variance(qf) > 1e-3
+        if not active.any():
+            return Retrieval.failed("query has no structure inside its valid area", n)
+        weights = np.array([s.weight for s in self.specs])
+
+        # 1. coarse exhaustive matched filter
+        pc = index.positions("coarse")
+        yaws = C.yaw_grid(cfg.coarse_rotations)
+        sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+        vals, wts = F.templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
+        vol = matched_filter(index.coarse_spec, vals, wts, weights, active,
+                             fft_shape=index.coarse.shape[1:], out_shape=pc.shape)
+        surface = vol.max(0)
+        coarse_cells = C.cell_pool(surface, pc)
+
+        # 2. peaks and their heading modes
+        sep = math.radians(cfg.heading_separation_deg)
+        pairs = []  # (coarse score, i, j, yaw)
+        for i, j in C.nms_peaks(surface, cfg.peaks, cfg.nms_radius_m / cfg.coarse_resolution):
+            for yaw, s in C.heading_modes(vol[:, i, j], yaws, cfg.headings_per_peak, min_separation=sep):
+                pairs.append((s, i, j, yaw))
+        pairs.sort(key=lambda p: -p[0])
+        pairs = pairs[:cfg.max_pairs]
+
+        # 3. fine exact masked NCC around each pair
+        fine = self._refine(qf, index, pairs, weights, active)
+        cells, entries = self._cells(fine, coarse_cells, pairs, index.positions("fine"), sep)
+        debug = {"coarse_surface": surface, "coarse_cell_scores": coarse_cells,
+                 "coarse_resolution": pc.resolution, "pairs": len(pairs)}
+        return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
+
+    def _refine(self, qf: F.QueryPyramid, index: PyramidIndex, pairs, weights, active):
+        """Exact masked NCC around each (peak, heading) pair -> list of refined hypotheses."""
+        cfg = self.config
+        pf = index.positions("fine")
+        pc = index.positions("coarse")
+        sf = F.template_size(cfg.fine_resolution, cfg.radius_m)
+        t = int(math.ceil(cfg.fine_search_m / cfg.fine_resolution))
+        nrot = int(round(cfg.fine_span_deg / cfg.fine_step_deg))
+        offs = np.radians(np.arange(-nrot, nrot + 1) * cfg.fine_step_deg)
+        span = 2 * t + 1
+        size = sf + 2 * t
+        fft_shape = (sfft.next_fast_len(size, real=True),) * 2
+        centres, yaws_all, patches = [], [], []
+        patch_of = {}
+        e = index.fine_extra
+        for _, i, j, yaw in pairs:
+            fi, fj = pf.index_of(pc.world(i, j))
+            if (fi, fj) not in patch_of:
+                patch_of[(fi, fj)] = len(patches)
+                r0, c0 = e + fi - t, e + fj - t
+                patches.append(index.fine[:, r0:r0 + size, c0:c0 + size])
+            centres.append((fi, fj))
+            yaws_all.extend(yaw + offs)
+        patches = np.stack(patches)
+        spec = rspectrum(patches, fft_shape)
+        spec_sq = rspectrum(patches * patches, fft_shape)
+        which = np.repeat([patch_of[c] for c in centres], len(offs))
+        vals, wts = F.templates(qf, yaws_all, resolution=cfg.fine_resolution, size=sf, radius_m=cfg.radius_m)
+        ncc = masked_ncc(spec[which], spec_sq[which], vals, wts, fft_shape=fft_shape, out_shape=(span, span))
+        score = combine(ncc, weights, active).reshape(len(pairs), len(offs), span, span)
+        out = []
+        step = math.radians(cfg.fine_step_deg)
+        for p, (fi, fj) in enumerate(centres):
+            s = score[p].copy()
+            ii = fi - t + np.arange(span)
+            jj = fj - t + np.arange(span)
+            outside = (ii[:, None] < 0) | (ii[:, None] >= pf.shape[0]) | (jj[None] < 0) | (jj[None] >= pf.shape[1])
+            s[:, outside] = -np.inf
+            k, a, b = np.unravel_index(int(np.argmax(s)), s.shape)
+            best = float(s[k, a, b])
+            if not np.isfinite(best):
+                continue
+            da = C.parabola(s[k, a - 1, b], best, s[k, a + 1, b]) if 0 < a < span - 1 else 0.0
+            db = C.parabola(s[k, a, b - 1], best, s[k, a, b + 1]) if 0 < b < span - 1 else 0.0
+            dk = C.parabola(s[k - 1, a, b], best, s[k + 1, a, b]) if 0 < k < len(offs) - 1 else 0.0
+            gi, gj = int(ii[a]), int(jj[b])
+            x, y = pf.world(gi + da, gj + db)
+            yaw = pairs[p][3] + offs[k] + dk * step
+            out.append((best, pf.cell(gi, gj), float(x), float(y), float(yaw)))
+        return out
+
+    def _cells(self, fine, coarse_cells, pairs, pf: C.Positions, sep: float):
+        """Per-cell best refined hypothesis (with its headings) and the 10x10 cell scores."""
+        by_cell: dict[tuple[int, int], list] = {}
+        for hyp in fine:
+            by_cell.setdefault(hyp[1], []).append(hyp)
+        entries = []
+        cells = np.array(coarse_cells, float)
+        refined = np.zeros(cells.shape, bool)
+        for cell, hyps in by_cell.items():
+            hyps.sort(key=lambda h: -h[0])
+            best = hyps[0]
+            heads: list[tuple[float, float]] = []
+            for h in hyps:
+                if all(abs(math.remainder(h[4] - y, 2 * math.pi)) >= sep for y, _ in heads):
+                    heads.append((h[4], h[0]))
+            entries.append((cell, best[0], best[2], best[3], best[4], heads))
+            refined[cell] = True
+        if entries:
+            fine_s = np.array([e[1] for e in entries])
+            coarse_s = np.array([coarse_cells[e[0]] for e in entries])
+            finite = np.isfinite(coarse_s)
+            if finite.sum() >= 2 and np.ptp(coarse_s[finite]) > 1e-9:
+                slope, icpt = np.polyfit(coarse_s[finite], fine_s[finite], 1)
+                slope = max(slope, 0.0)
+            else:
+                slope, icpt = 0.0, float(fine_s.min())
+            mapped = np.minimum(slope * cells + icpt, fine_s.min() - 1e-6)
+            cells = np.where(refined, -np.inf, np.where(np.isfinite(cells), mapped, -np.inf))
+            for e in entries:
+                cells[e[0]] = e[1]
+        return cells, entries
