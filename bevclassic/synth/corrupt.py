@@ -245,12 +245,6 @@ def corrupt(query: BEVRaster, level, rng: np.random.Generator) -> BEVRaster:
                 small[0] = False
                 out[idx[name]][small[lab]] = 0
 
-    # 4. markings only near the vehicle
-    far = dist > lv.marking_range_m
-    for name in MARKING_CLASSES:
-        if name in idx:
-            out[idx[name]][far] = 0
-
     # 5. spurious blobs, false dashes, missed blobs (within the sensor range)
     reach = min(lv.range_m, 0.5 * min(H, W) * res)
 
@@ -287,6 +281,12 @@ def corrupt(query: BEVRaster, level, rng: np.random.Generator) -> BEVRaster:
         for ci in areas:
             sm = cv2.dilate(out[ci], ker)
             out[ci][far15] = sm[far15]
+
+    # 4. markings only near the vehicle (after 5: false dashes obey it too)
+    far = dist > lv.marking_range_m
+    for name in MARKING_CLASSES:
+        if name in idx:
+            out[idx[name]][far] = 0
 
     # 7. what was observed at all
     valid = valid0.copy()

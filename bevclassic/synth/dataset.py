@@ -4,9 +4,8 @@ One dataset holds one town map (``maps/town.png``) and ``samples`` samples. Samp
 ``i`` draws everything from :func:`bevclassic.protocol.sample_rng` ``(seed, i)``
 streams, so it is identical whatever the number of samples:
 
-* ``pose``: :func:`~bevclassic.synth.poses.sample_drive_pose` (on a road, heading
-  along it), kept at least ``query_m / 2`` metres inside the map is NOT required:
-  queries that reach past the map edge are marked unknown there;
+* ``pose``: :func:`~bevclassic.synth.poses.sample_drive_pose` (on a road inside the
+  map, heading along it); query pixels that fall past the map edge are unknown;
 * ``window``: :func:`~bevclassic.protocol.perturbed_window` (paper protocol: truth
   uniform within +-200 m of the window centre, shifted to lie inside the map);
 * ``context``: ``night`` with probability 0.2 and ``rain`` with probability 0.2,
@@ -20,8 +19,8 @@ streams, so it is identical whatever the number of samples:
   :class:`~bevclassic.synth.poses.OdometryNoise` (1.5 % of distance per axis and
   0.2 deg per step);
 * ``sensors`` (optional): ``"lidar"`` calls ``bevclassic.lidar.simulate_sweep`` and
-  stores ``sensors/<id>_lidar.bin`` (``kitti_bin``: float32 x, y, z, intensity, ego
-  frame); ``"camera"`` calls ``bevclassic.camera.simulate.simulate_cameras`` (see
+  stores ``sensors/<id>_lidar.bin`` in the ego frame (``nuscenes_bin``: float32 x, y,
+  z, intensity, ring; ``kitti_bin`` when the simulator gives no ring); ``"camera"`` calls ``bevclassic.camera.simulate.simulate_cameras`` (see
   :func:`_camera_entries` for the expected return value) and stores JPEGs.
 
 A ``synth.json`` next to ``dataset.json`` records the generator settings, so any
@@ -201,11 +200,15 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
                     cloud = lidar(town, pose, rain=rain, rng=srng)
                     rel_l = f"sensors/{sid}_lidar.bin"
                     (out / "sensors").mkdir(parents=True, exist_ok=True)
-                    inten = cloud.intensity if cloud.intensity is not None else np.zeros(len(cloud.xyz))
-                    arr = np.concatenate([np.asarray(cloud.xyz, np.float32),
-                                          np.asarray(inten, np.float32)[:, None]], 1)
-                    arr.astype("<f4").tofile(out / rel_l)
-                    sensor_entry.update({"lidar": rel_l, "lidar_format": "kitti_bin",
+                    n = len(cloud.xyz)
+                    inten = cloud.intensity if cloud.intensity is not None else np.zeros(n)
+                    cols = [np.asarray(cloud.xyz, np.float32), np.asarray(inten, np.float32)[:, None]]
+                    fmt = "kitti_bin"
+                    if cloud.ring is not None:
+                        cols.append(np.asarray(cloud.ring, np.float32)[:, None])
+                        fmt = "nuscenes_bin"
+                    np.concatenate(cols, 1).astype("<f4").tofile(out / rel_l)
+                    sensor_entry.update({"lidar": rel_l, "lidar_format": fmt,
                                          "T_ego_lidar": np.eye(4).tolist()})
                 if camera is not None:
                     shots = camera(town, pose, night=night, rain=rain, rng=srng)

@@ -84,6 +84,8 @@ def sample_drive_pose(town: Town, rng: np.random.Generator, *, heading_noise_deg
         xy = c + left * off
         if not (_inside(town, xy, margin_m) and _on_drivable(town, xy)):
             continue
+        if any(np.hypot(*(xy - town.nodes[k])) < ring[0] + 2.0 for k, ring in town.roundabouts.items()):
+            continue  # the road centreline crosses the island; ring driving comes from histories
         yaw = math.atan2(d[1], d[0]) + math.radians(float(rng.normal(0.0, heading_noise_deg)))
         return Pose2D(float(xy[0]), float(xy[1]), wrap_angle(yaw))
     raise RuntimeError(f"no drivable pose found in {max_tries} tries")
@@ -109,9 +111,32 @@ def _locate(town: Town, pose: Pose2D):
     return best[1:]
 
 
+def _backward_polyline(road, s: float, sign: int, lateral: float) -> np.ndarray:
+    """Points from arclength ``s`` back to the road end the vehicle came from, offset by
+    ``lateral`` metres to the left of the travel direction ``sign``."""
+    if sign > 0:
+        keep = road.s < s
+        pts, ts = road.points[keep][::-1], road.s[keep][::-1]
+    else:
+        keep = road.s > s
+        pts, ts = road.points[keep], road.s[keep]
+    c, _ = road.point_at(s)
+    pts = np.vstack([c, pts]) if len(pts) else np.vstack([c, c])
+    tan = np.gradient(road.points, axis=0)
+    tan /= np.maximum(np.hypot(*tan.T), 1e-9)[:, None]
+    t = np.stack([np.interp(np.concatenate([[s], ts]), road.s, tan[:, k]) for k in (0, 1)], -1) * sign
+    left = np.stack([-t[:, 1], t[:, 0]], -1)
+    return pts + lateral * left
+
+
 def trajectory_back(town: Town, pose: Pose2D, n: int, step_m: float = 5.0,
                     rng: np.random.Generator | None = None, *, heading_noise_deg: float = 1.0) -> list[Pose2D]:
     """The ``n`` poses the vehicle had before ``pose``, ``step_m`` apart along the road.
+
+    The path behind the vehicle is traced backwards along its road; at a junction the
+    road it came from is drawn at random with weights ``exp(3 cos(turn))`` (mostly
+    straight on), at a dead end it had turned round, and through a roundabout it drove
+    counter-clockwise around the ring.
 
     Parameters
     ----------
@@ -125,7 +150,7 @@ def trajectory_back(town: Town, pose: Pose2D, n: int, step_m: float = 5.0,
     rng : numpy.random.Generator, optional
         Junction choices and heading noise; a fixed default when omitted.
     heading_noise_deg : float
-        Standard deviation of each earlier heading about the road tangent.
+        Standard deviation of each earlier heading about the path tangent.
 
     Returns
     -------
@@ -135,46 +160,72 @@ def trajectory_back(town: Town, pose: Pose2D, n: int, step_m: float = 5.0,
     if n < 0 or step_m <= 0:
         raise ValueError(f"n must be >= 0 and step_m > 0, got n={n}, step_m={step_m}")
     rng = rng if rng is not None else np.random.default_rng(0)
+    if n == 0:
+        return []
     rid, s, sign, lateral = _locate(town, pose)
-    out = []
-    for _ in range(n):
-        remaining = step_m
-        while True:
-            road = town.roads[rid]
-            # moving backwards: against the travel direction along the road
-            avail = s if sign > 0 else road.length - s
-            if remaining <= avail:
-                s = s - sign * remaining
-                break
-            remaining -= avail
-            node = road.start if sign > 0 else road.end
-            options = [i for i in town.node_roads(node) if i != rid]
-            if not options:  # dead end: the vehicle came down this road in the other direction
-                s = 0.0 if sign > 0 else road.length
-                sign = -sign
-                lateral = -lateral
-                continue
-            back_dir = -road.point_at(0.0 if sign > 0 else road.length)[1] * sign
-            weights = []
-            for i in options:
-                o = town.roads[i]
-                t = o.point_at(0.0)[1] if o.start == node else -o.point_at(o.length)[1]
-                weights.append(math.exp(3.0 * float(np.dot(t, back_dir))))
-            weights = np.asarray(weights) / np.sum(weights)
-            rid = options[int(rng.choice(len(options), p=weights))]
-            o = town.roads[rid]
-            # arriving at node while moving backwards means we leave it along o
-            if o.start == node:
-                s, sign = 0.0, -1
-            else:
-                s, sign = o.length, 1
-            lateral = o.lane_offset(0) if o.lanes > 1 else 0.0
+    parts = [pose.xy[None]]
+    total = 0.0
+    need = n * step_m + 1.0
+    while total < need:
         road = town.roads[rid]
-        c, t = road.point_at(s)
-        d = t * sign
-        xy = c + np.array([-d[1], d[0]]) * lateral
-        yaw = math.atan2(d[1], d[0]) + math.radians(float(rng.normal(0.0, heading_noise_deg)))
-        out.append(Pose2D(float(xy[0]), float(xy[1]), wrap_angle(yaw)))
+        seg = _backward_polyline(road, s, sign, lateral)
+        node = road.start if sign > 0 else road.end
+        ring = town.roundabouts.get(node)
+        if ring is not None:
+            r_mid = 0.5 * (ring[0] + ring[1])
+            far = np.hypot(*(seg - town.nodes[node]).T) >= r_mid
+            seg = seg[far] if far.any() else seg[:1]
+        parts.append(seg)
+        total += float(np.sum(np.hypot(*np.diff(np.vstack(parts[-2:]), axis=0).T)))
+        if total >= need:
+            break
+        options = [i for i in town.node_roads(node) if i != rid]
+        if not options:  # dead end: the vehicle had come down this road the other way
+            sign, lateral = -sign, -lateral
+            s = 0.0 if sign < 0 else road.length
+            continue
+        end_t = road.point_at(0.0 if sign > 0 else road.length)[1]
+        back_dir = -end_t * sign  # direction of backward motion at the node
+        weights = []
+        for i in options:
+            o = town.roads[i]
+            t = o.point_at(0.0)[1] if o.start == node else -o.point_at(o.length)[1]
+            weights.append(math.exp(3.0 * float(np.dot(t, back_dir))))
+        weights = np.asarray(weights) / np.sum(weights)
+        rid = options[int(rng.choice(len(options), p=weights))]
+        o = town.roads[rid]
+        # arriving at the node while moving backwards means leaving it along o
+        s, sign = (0.0, -1) if o.start == node else (o.length, 1)
+        lateral = o.lane_offset(0)
+        if ring is not None:
+            c = town.nodes[node]
+            r_mid = 0.5 * (ring[0] + ring[1])
+            nxt = _backward_polyline(o, s, sign, lateral)
+            d_o = np.hypot(*(nxt - c).T)
+            j = int(np.argmax(d_o >= r_mid)) if np.any(d_o >= r_mid) else len(nxt) - 1
+            th_b = math.atan2(*(parts[-1][-1] - c)[::-1])
+            th_o = math.atan2(*(nxt[j] - c)[::-1])
+            sweep = (th_b - th_o) % (2 * math.pi)  # forward ccw from th_o to th_b
+            k = max(2, int(sweep * r_mid))
+            th = th_b - np.linspace(0.0, sweep, k)
+            parts.append(c + r_mid * np.stack([np.cos(th), np.sin(th)], -1))
+            total += sweep * r_mid
+    path = np.vstack(parts)
+    seg_len = np.hypot(*np.diff(path, axis=0).T)
+    keep = np.concatenate([[True], seg_len > 1e-6])
+    path = path[keep]
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    out = []
+    for k in range(1, n + 1):
+        d = k * step_m
+        x = np.interp(d, cum, path[:, 0])
+        y = np.interp(d, cum, path[:, 1])
+        # heading = forward travel = against the backward path, over +-1 m
+        xa = np.array([np.interp(d - 1.0, cum, path[:, 0]), np.interp(d - 1.0, cum, path[:, 1])])
+        xb = np.array([np.interp(d + 1.0, cum, path[:, 0]), np.interp(d + 1.0, cum, path[:, 1])])
+        fwd = xa - xb
+        yaw = math.atan2(fwd[1], fwd[0]) + math.radians(float(rng.normal(0.0, heading_noise_deg)))
+        out.append(Pose2D(float(x), float(y), wrap_angle(yaw)))
     return out[::-1]
 
 
