@@ -1,0 +1,167 @@
+"""Argoverse 2 sensor log -> dataset format v1.
+
+A log folder holds ``city_SE3_egovehicle.feather`` (ego -> city poses by timestamp),
+``sensors/lidar/<timestamp_ns>.feather`` (sweeps, already in the ego frame: x forward,
+y left, z up, origin at the rear axle) and ``map/log_map_archive_*.json`` (the vector
+map in the same city frame). Per sweep:
+
+* truth = the ego pose at the sweep's timestamp (exact match, or the nearest pose
+  within ``max_pose_gap_ns``); poses come from the feather via pyarrow, or from
+  ``derived/sweep_poses.json`` when that exists and pyarrow does not;
+* window by the paper's rule around the truth on the log's map (one shared map: a log
+  map is a few hundred metres; the canvas is grown to at least the window size);
+* sensors: the sweep, linked as ``lidar_format: "feather"`` (columns x, y, z,
+  intensity, ...), or with ``lidar="derived"`` the ``derived/<timestamp>.npz`` arrays
+  (``lidar_format: "npz"``, key ``xyz``); ``T_ego_lidar`` is the identity;
+* query: the ground-truth BEV raster from the map at the truth; history: the previous
+  sweeps of the log with their exact relative poses.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..dataset import DatasetWriter, HistoryFrame, Sample
+from ..errors import InputError
+from ..geometry import EgoFrame, Pose2D
+from ..protocol import perturbed_window, sample_rng
+from ..raster import CLASSES
+from ..vector.av2 import read_av2_map
+from .common import BuildSummary, MapStore
+from .nuscenes import quaternion_matrix
+
+__all__ = ["build_av2", "read_av2_poses", "av2_sweeps"]
+
+
+def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
+    """timestamp_ns -> 4x4 city_SE3_egovehicle of a log (feather, else derived JSON)."""
+    logdir = Path(logdir)
+    feather = logdir / "city_SE3_egovehicle.feather"
+    derived = logdir / "derived" / "sweep_poses.json"
+    if feather.is_file():
+        try:
+            import pyarrow.feather as pf
+        except ImportError:
+            pf = None
+        if pf is not None:
+            t = pf.read_table(feather)
+            need = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+            missing = [c for c in need if c not in t.column_names]
+            if missing:
+                raise InputError(f"missing column(s) {missing}", file=feather, key=missing[0])
+            cols = {c: t.column(c).to_numpy() for c in need}
+            out = {}
+            for i, ts in enumerate(cols["timestamp_ns"]):
+                m = np.eye(4)
+                m[:3, :3] = quaternion_matrix([cols["qw"][i], cols["qx"][i], cols["qy"][i], cols["qz"][i]])
+                m[:3, 3] = [cols["tx_m"][i], cols["ty_m"][i], cols["tz_m"][i]]
+                out[int(ts)] = m
+            return out
+    if derived.is_file():
+        try:
+            d = json.loads(derived.read_text())
+            return {int(ts): np.asarray(v["city_SE3_egovehicle"], float) for ts, v in d["sweeps"].items()}
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise InputError(f"cannot read sweep poses ({e})", file=derived) from None
+    raise InputError("no ego poses: need city_SE3_egovehicle.feather (with pyarrow) or "
+                     "derived/sweep_poses.json", file=feather)
+
+
+def av2_sweeps(logdir: str | Path) -> list[int]:
+    """Timestamps (ns) of the log's lidar sweeps, ascending."""
+    d = Path(logdir) / "sensors" / "lidar"
+    if not d.is_dir():
+        raise InputError("lidar sweep folder not found", file=d)
+    ts = []
+    for p in d.glob("*.feather"):
+        try:
+            ts.append(int(p.stem))
+        except ValueError:
+            raise InputError("sweep file name must be <timestamp_ns>.feather", file=p) from None
+    if not ts:
+        raise InputError("no lidar sweeps (*.feather)", file=d)
+    return sorted(ts)
+
+
+def _pose_at(poses: dict[int, np.ndarray], stamps: np.ndarray, ts: int, max_gap: int, file) -> np.ndarray:
+    if ts in poses:
+        return poses[ts]
+    i = int(np.argmin(np.abs(stamps - ts)))
+    if abs(int(stamps[i]) - ts) > max_gap:
+        raise InputError(f"no ego pose within {max_gap / 1e6:.0f} ms of sweep {ts}", file=file,
+                         key="timestamp_ns")
+    return poses[int(stamps[i])]
+
+
+def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: float = 500.0,
+              max_offset_m: float = 200.0, query_m: float = 100.0, history: int = 1, lidar: str = "feather",
+              copy_sensors: bool = False, max_pose_gap_ns: int = 50_000_000, overwrite: bool = False,
+              progress: Callable[[int], None] | None = None) -> BuildSummary:
+    """Write every lidar sweep of an Argoverse 2 log as a format-v1 sample.
+
+    Parameters
+    ----------
+    logdir : the log folder.
+    out : dataset folder.
+    lidar : "feather" (the raw sweep) or "derived" (``derived/<ts>.npz``).
+    history : previous sweeps per sample (with ground-truth queries).
+    copy_sensors : copy instead of symlink.
+    """
+    logdir, out = Path(logdir), Path(out)
+    if lidar not in ("feather", "derived"):
+        raise ValueError(f"lidar must be 'feather' or 'derived', got {lidar!r}")
+    maps = sorted((logdir / "map").glob("log_map_archive_*.json"))
+    if not maps:
+        raise InputError("no map/log_map_archive_*.json in the log", file=logdir / "map")
+    vmap = read_av2_map(maps[0])
+    poses = read_av2_poses(logdir)
+    stamps = np.array(sorted(poses), np.int64)
+    sweeps = av2_sweeps(logdir)
+    qframe = EgoFrame.square(query_m, resolution)
+    log = logdir.name
+    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
+        store = MapStore(w, vmap, name=log, resolution=resolution, window_m=window_m, mode="shared")
+        (out / "av2.json").write_text(json.dumps({
+            "generator": "bevclassic.builders.build_av2", "log": str(logdir), "map": str(maps[0]),
+            "seed": seed, "lidar": lidar, "resolution": resolution, "window_m": window_m,
+            "max_offset_m": max_offset_m, "query_m": query_m, "history": history}, indent=2) + "\n")
+        done: list[Pose2D] = []
+        for i, ts in enumerate(sweeps):
+            T = _pose_at(poses, stamps, ts, max_pose_gap_ns, logdir / "city_SE3_egovehicle.feather")
+            pose = Pose2D.from_matrix(T)
+            sid = f"{log}_{ts}"
+            window = perturbed_window(pose.xy, sample_rng(seed, i), map_bounds=store.bounds,
+                                      window_m=window_m, max_offset_m=max_offset_m, resolution=resolution)
+            map_rel, _ = store.map_for(sid, window)
+            if lidar == "feather":
+                src, fmt = logdir / "sensors" / "lidar" / f"{ts}.feather", "feather"
+            else:
+                src, fmt = logdir / "derived" / f"{ts}.npz", "npz"
+            rel = f"sensors/{log}/{src.name}"
+            if not src.is_file():
+                raise InputError("sweep file not found", file=src)
+            dst = out / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if dst.exists() or dst.is_symlink():
+                dst.unlink()
+            shutil.copyfile(src, dst) if copy_sensors else os.symlink(os.path.abspath(src), dst)
+            qrel, qvrel = w.write_query(sid, store.query(pose, qframe), write_valid=True)
+            hist = []
+            for j, hp in enumerate(done[-history:] if history > 0 else []):
+                hrel, hvrel = w.write_query(f"{sid}_h{j}", store.query(hp, qframe), write_valid=True)
+                hist.append(HistoryFrame(hrel, pose.inverse() @ hp, hvrel))
+            w.add_sample(Sample(id=sid, map=map_rel, window=window, pose=pose, query=qrel,
+                                query_resolution_m=resolution, history=tuple(hist),
+                                context={"night": False, "rain": False},
+                                sensors={"lidar": rel, "lidar_format": fmt, "T_ego_lidar": np.eye(4).tolist()},
+                                query_valid=qvrel, extra={"log": log, "timestamp_ns": ts,
+                                                          "city_SE3_egovehicle": np.asarray(T).tolist()}))
+            done.append(pose)
+            if progress is not None:
+                progress(1)
+    return BuildSummary(out, len(sweeps), store.n_maps, store.mode)

@@ -1,0 +1,210 @@
+"""Pieces every dataset builder shares: where the base map goes, poses on the road.
+
+Memory rule: a builder holds the vector map plus at most one rendered window. A map
+whose full raster is small (:data:`SHARED_MAX_PX`, e.g. a 3.4 km x 1 km city at
+0.5 m/px is 14 Mpx) is rendered once and shared by all samples; a larger one is
+rendered per sample as a crop of the search window (the paper's nuScenes protocol
+crops a 500 m window per sample), so a 6,019-sample run never holds the whole city.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..dataset import DatasetWriter
+from ..errors import InputError
+from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
+from ..raster import CLASSES, BEVRaster, MapRaster, render_query
+from ..vector.model import VectorMap
+from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
+
+__all__ = ["SHARED_MAX_PX", "MapStore", "BuildSummary", "sample_road_pose", "road_heading",
+           "poses_back_along"]
+
+#: Largest map (pixels per layer) that is written once and shared by all samples.
+SHARED_MAX_PX = 36_000_000
+
+
+@dataclass
+class BuildSummary:
+    """What a builder wrote."""
+
+    root: Path
+    samples: int
+    maps: int
+    map_mode: str
+    notes: list[str] = field(default_factory=list)
+
+
+class MapStore:
+    """The base map(s) of one vector map inside a dataset being written.
+
+    Parameters
+    ----------
+    writer : DatasetWriter
+    vmap : VectorMap
+    name : str
+        Base name of the map file(s) under ``maps/``.
+    resolution : float
+        Metres per pixel.
+    window_m : float
+        Search-window edge; the map canvas is grown to at least this size (an empty
+        margin is "nothing there", which is what the map says about it).
+    mode : {"auto", "shared", "per-sample"}
+    """
+
+    def __init__(self, writer: DatasetWriter, vmap: VectorMap, *, name: str, resolution: float = 0.5,
+                 window_m: float = 500.0, mode: str = "auto", margin_m: float = 0.0):
+        if mode not in ("auto", "shared", "per-sample"):
+            raise ValueError(f"mode must be auto, shared or per-sample, got {mode!r}")
+        self.writer, self.vmap, self.name, self.resolution = writer, vmap, name, resolution
+        self.frame = map_frame_for(vmap.bounds, resolution, margin_m=margin_m, min_size_m=window_m)
+        h, w = self.frame.shape
+        self.mode = mode if mode != "auto" else ("shared" if h * w <= SHARED_MAX_PX else "per-sample")
+        self._shared: MapRaster | None = None
+        self._shared_rel: str | None = None
+        self.n_maps = 0
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        return self.frame.bounds
+
+    def shared_raster(self) -> MapRaster:
+        if self._shared is None:
+            self._shared = rasterize(self.vmap, self.frame)
+        return self._shared
+
+    def map_for(self, sample_id: str, window) -> tuple[str, MapRaster]:
+        """Relative map path for a sample with this window, and the window's raster."""
+        if self.mode == "shared":
+            raster = self.shared_raster()
+            if self._shared_rel is None:
+                self._shared_rel = self.writer.add_map(self.name, raster)
+                self.n_maps += 1
+            return self._shared_rel, raster.crop(window)
+        crop = rasterize(self.vmap, MapFrame(tuple(window), self.resolution))
+        self.n_maps += 1
+        return self.writer.add_map(f"{self.name}_{sample_id}", crop), crop
+
+    def query(self, pose: Pose2D, frame: EgoFrame) -> BEVRaster:
+        """Ground-truth BEV query at ``pose`` (unknown outside the vector map's extent)."""
+        if self.mode == "shared":
+            # warp only the part under the query: render_query converts its whole input
+            fh, fw = frame.extent_m
+            half = 0.5 * math.hypot(fh, fw) + 2 * self.resolution
+            x0, y0, x1, y1 = self.bounds
+            box = (max(x0, pose.x - half), max(y0, pose.y - half), min(x1, pose.x + half), min(y1, pose.y + half))
+            if box[2] - box[0] < self.resolution or box[3] - box[1] < self.resolution:
+                return render_vector_query(self.vmap, pose, frame)
+            q = render_query(self.shared_raster().crop(box), pose, frame)
+            return _unknown_outside(q, pose, self.vmap.bounds)
+        return render_vector_query(self.vmap, pose, frame)
+
+
+def _unknown_outside(q: BEVRaster, pose: Pose2D, bounds) -> BEVRaster:
+    world = pose.transform(q.frame.pixel_centers_ego().reshape(-1, 2)).reshape(q.shape + (2,))
+    inside = ((world[..., 0] >= bounds[0]) & (world[..., 0] <= bounds[2]) &
+              (world[..., 1] >= bounds[1]) & (world[..., 1] <= bounds[3]))
+    return BEVRaster(q.layers, q.classes, q.frame, q.valid & inside)
+
+
+# --- poses on the road ---------------------------------------------------------------------
+def road_heading(drivable: np.ndarray, frame: MapFrame, xy, *, reach_m: float = 25.0,
+                 step_deg: float = 5.0) -> float:
+    """Direction (radians, in [0, pi)) of the longest drivable chord through ``xy``.
+
+    Rays are cast both ways at every ``step_deg`` up to ``reach_m``; on a road the
+    longest free chord runs along it (at a junction, along one of its arms).
+    """
+    res = frame.resolution
+    angles = np.radians(np.arange(0.0, 180.0, step_deg))
+    t = np.arange(-reach_m, reach_m + res, res / 2)
+    pts = np.asarray(xy, float)[None, None] + t[None, :, None] * np.stack([np.cos(angles), np.sin(angles)], -1)[:, None]
+    rc = frame.rowcol(pts)
+    H, W = frame.shape
+    ok = (rc[..., 0] >= 0) & (rc[..., 0] < H) & (rc[..., 1] >= 0) & (rc[..., 1] < W)
+    on = np.zeros(ok.shape, bool)
+    on[ok] = drivable[rc[..., 0][ok], rc[..., 1][ok]]
+    mid = len(t) // 2
+    # free run from the centre outwards in both directions
+    fwd = np.argmin(np.c_[on[:, mid:], np.zeros(len(angles), bool)], axis=1)
+    back = np.argmin(np.c_[on[:, :mid + 1][:, ::-1], np.zeros(len(angles), bool)], axis=1)
+    return float(angles[int(np.argmax(fwd + back))])
+
+
+def sample_road_pose(vmap: VectorMap, drivable: np.ndarray, frame: MapFrame, rng: np.random.Generator, *,
+                     heading_noise_deg: float = 2.0, lateral_noise_m: float = 0.3, margin_m: float = 0.0,
+                     max_tries: int = 500) -> Pose2D:
+    """A pose of a vehicle on the map's drivable area, heading along the road.
+
+    With lane centerlines (Lanelet2, Argoverse 2) a lane is drawn with probability
+    proportional to its length, a point uniformly along it, and the heading is the lane
+    tangent (driving direction); otherwise a drivable pixel is drawn uniformly and the
+    heading follows :func:`road_heading` with a random travel direction. Gaussian
+    lane-keeping noise is added to both; the pose always lies on ``drivable``.
+
+    Parameters
+    ----------
+    drivable : (H, W) bool on ``frame``.
+    margin_m : keep the pose this far inside the frame.
+    """
+    x0, y0, x1, y1 = frame.bounds
+    H, W = frame.shape
+
+    def on_road(xy) -> bool:
+        if not (x0 + margin_m <= xy[0] <= x1 - margin_m and y0 + margin_m <= xy[1] <= y1 - margin_m):
+            return False
+        r, c = frame.rowcol(np.asarray(xy, float))
+        return bool(0 <= r < H and 0 <= c < W and drivable[r, c])
+
+    lanes = [ln for ln in vmap.lanes if ln.length > 1.0]
+    lengths = np.array([ln.length for ln in lanes])
+    flat = None
+    for _ in range(max_tries):
+        if lanes:
+            ln = lanes[int(rng.choice(len(lanes), p=lengths / lengths.sum()))]
+            s = rng.uniform(0, ln.length)
+            p = np.asarray(ln.interpolate(s).coords[0])
+            q = np.asarray(ln.interpolate(min(ln.length, s + 0.5)).coords[0])
+            q0 = np.asarray(ln.interpolate(max(0.0, s - 0.5)).coords[0])
+            d = q - q0
+            yaw = math.atan2(d[1], d[0])
+            normal = np.array([-math.sin(yaw), math.cos(yaw)])
+            xy = p + normal * rng.normal(0, lateral_noise_m)
+        else:
+            if flat is None:
+                flat = np.flatnonzero(drivable)
+                if flat.size == 0:
+                    raise InputError("the map has no drivable area to put a vehicle on",
+                                     file=vmap.source or None, key="drivable_area")
+            k = flat[rng.integers(flat.size)]
+            r, c = divmod(int(k), W)
+            xy = frame.pixel_center(r, c) + rng.uniform(-0.5, 0.5, 2) * frame.resolution
+            yaw = road_heading(drivable, frame, xy) + (math.pi if rng.random() < 0.5 else 0.0)
+        if on_road(xy):
+            return Pose2D(float(xy[0]), float(xy[1]),
+                          wrap_angle(yaw + math.radians(rng.normal(0, heading_noise_deg))))
+    raise InputError(f"no pose on the drivable area after {max_tries} tries (map too small for the "
+                     f"margin of {margin_m} m?)", file=vmap.source or None, key="drivable_area")
+
+
+def poses_back_along(pose: Pose2D, n: int, step_m: float, drivable: np.ndarray, frame: MapFrame) -> list[Pose2D]:
+    """``n`` earlier poses, oldest first, ``step_m`` apart behind ``pose``, bending with the road.
+
+    Each step goes back along the current heading, re-aimed at the drivable direction
+    nearest to it (:func:`road_heading`), like a vehicle that followed the road.
+    """
+    out = []
+    cur = pose
+    for _ in range(n):
+        back = cur.yaw + math.pi
+        xy = cur.xy + step_m * np.array([math.cos(back), math.sin(back)])
+        axis = road_heading(drivable, frame, xy, reach_m=15.0)
+        # of the two directions along the road axis, keep the one closest to our heading
+        yaw = min((axis, axis + math.pi), key=lambda a: abs(wrap_angle(a - cur.yaw)))
+        cur = Pose2D(float(xy[0]), float(xy[1]), wrap_angle(yaw))
+        out.append(cur)
+    return out[::-1]

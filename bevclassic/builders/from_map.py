@@ -1,0 +1,106 @@
+"""``from-map``: the paper's ground-truth-segmentation protocol on any vector map.
+
+For every sample (seeded, reproducible per sample via :func:`bevclassic.protocol.sample_rng`):
+
+1. a pose on the drivable area heading along the road (:func:`~.common.sample_road_pose`);
+2. the search window by the paper's rule (:func:`bevclassic.protocol.perturbed_window`:
+   centre = truth + uniform(-200, 200) m per axis, 500 m x 500 m, snapped to pixels,
+   shifted inside the map);
+3. the ground-truth BEV query (100 m x 100 m at 0.5 m/px) rendered from the map at the
+   pose, then corrupted with :func:`bevclassic.synth.corrupt` at ``level``
+   (``clean`` | ``noisy`` | ``hard``); unobserved pixels go to ``query_valid``;
+4. optional history frames behind the pose along the road, with odometry drift
+   (:func:`bevclassic.synth.odometry_rel_poses`).
+
+Real maps carry no weather: every sample's context is day and dry.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+from ..dataset import DatasetWriter, HistoryFrame, Sample
+from ..geometry import EgoFrame
+from ..protocol import perturbed_window, sample_rng
+from ..raster import CLASSES
+from ..vector.model import VectorMap
+from .common import BuildSummary, MapStore, poses_back_along, sample_road_pose
+
+__all__ = ["build_from_map"]
+
+_POSE, _CORRUPT, _HISTORY = 0, 1, 2
+
+
+def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", seed: int = 0,
+                   resolution: float = 0.5, window_m: float = 500.0, max_offset_m: float = 200.0,
+                   query_m: float = 100.0, frames: int = 1, step_m: float = 5.0, map_mode: str = "auto",
+                   name: str | None = None, overwrite: bool = False,
+                   progress: Callable[[int], None] | None = None) -> BuildSummary:
+    """Write a format-v1 dataset of ground-truth queries on a real vector map.
+
+    Parameters
+    ----------
+    vmap : the map (any reader's output).
+    out : dataset folder.
+    samples : number of samples (>= 1).
+    level : corruption level of the queries, {"clean", "noisy", "hard"}.
+    seed : dataset seed.
+    resolution, window_m, max_offset_m, query_m : the paper's protocol (0.5 m/px, 500 m
+        window, +-200 m offset, 100 m query).
+    frames : 1 = no history; K > 1 = K - 1 history frames ``step_m`` apart.
+    map_mode : "auto" | "shared" | "per-sample" (see :class:`~.common.MapStore`).
+    name : base name of the map files (default: the map file's stem).
+    """
+    from ..synth import OdometryNoise, corrupt, for_context, odometry_rel_poses
+
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"frames must be a positive integer, got {frames!r}")
+    lv = for_context(level)  # validates the name
+    out = Path(out)
+    name = name or (Path(vmap.source).stem if vmap.source else "map")
+    qframe = EgoFrame.square(query_m, resolution)
+    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
+        store = MapStore(w, vmap, name=name, resolution=resolution, window_m=window_m, mode=map_mode)
+        # the drivable layer of the whole canvas is the one full-size array kept (1 bit/px)
+        drivable_frame = store.frame
+        drivable = (store.shared_raster().layer("drivable_area") if store.mode == "shared" else
+                    _drivable_only(vmap, drivable_frame))
+        (out / "from_map.json").write_text(json.dumps({
+            "generator": "bevclassic.builders.build_from_map", "map": vmap.source, "map_frame": vmap.frame,
+            "map_bounds": list(store.bounds), "map_mode": store.mode, "seed": seed, "samples": samples,
+            "level": lv.name, "resolution": resolution, "window_m": window_m, "max_offset_m": max_offset_m,
+            "query_m": query_m, "frames": frames, "step_m": step_m, "repairs": list(vmap.repairs)},
+            indent=2) + "\n")
+        for i in range(samples):
+            sid = f"{name}_{i:05d}"
+            rng = sample_rng(seed, i, stream=_POSE)
+            pose = sample_road_pose(vmap, drivable, drivable_frame, rng)
+            window = perturbed_window(pose.xy, rng, map_bounds=store.bounds, window_m=window_m,
+                                      max_offset_m=max_offset_m, resolution=resolution)
+            map_rel, _ = store.map_for(sid, window)
+            crng = sample_rng(seed, i, stream=_CORRUPT)
+            q = corrupt(store.query(pose, qframe), lv, crng)
+            qrel, qvrel = w.write_query(sid, q, write_valid=True)
+            history = []
+            if frames > 1:
+                earlier = poses_back_along(pose, frames - 1, step_m, drivable, drivable_frame)
+                rel = odometry_rel_poses(pose, earlier, sample_rng(seed, i, stream=_HISTORY), OdometryNoise())
+                for j, (p, rp) in enumerate(zip(earlier, rel)):
+                    hq = corrupt(store.query(p, qframe), lv, crng)
+                    hrel, hvrel = w.write_query(f"{sid}_h{j}", hq, write_valid=True)
+                    history.append(HistoryFrame(hrel, rp, hvrel))
+            w.add_sample(Sample(id=sid, map=map_rel, window=window, pose=pose, query=qrel,
+                                query_resolution_m=resolution, history=tuple(history),
+                                context={"night": False, "rain": False}, query_valid=qvrel))
+            if progress is not None:
+                progress(1)
+    return BuildSummary(out, samples, store.n_maps, store.mode)
+
+
+def _drivable_only(vmap: VectorMap, frame):
+    from ..vector.rasterize import rasterize
+
+    return rasterize(vmap, frame, classes=("drivable_area",)).layers[0]

@@ -1,0 +1,91 @@
+"""``bevclassic dataset``: build format-v1 datasets from real data.
+
+    bevclassic dataset nuscenes --dataroot DIR --version v1.0-trainval --split val --out DIR
+    bevclassic dataset from-map MAP --format nuscenes|geojson|av2|lanelet2 --samples N \\
+        --level clean|noisy|hard --out DIR
+    bevclassic dataset av2 LOGDIR --out DIR
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+
+def add_arguments(p):
+    sub = p.add_subparsers(dest="dataset_command", metavar="SOURCE", required=True)
+
+    n = sub.add_parser("nuscenes", help="nuScenes keyframes by the paper's protocol")
+    n.add_argument("--dataroot", required=True, help="nuScenes root (tables, samples/, maps/expansion/)")
+    n.add_argument("--version", default="v1.0-trainval", help="tables version (default v1.0-trainval)")
+    n.add_argument("--split", default="val", help="val, train, mini_val, mini_train or all (default val)")
+    n.add_argument("--scenes", nargs="+", default=None, help="explicit scene names instead of the split")
+    n.add_argument("--history", type=int, default=2, help="previous keyframes per sample (default 2)")
+    n.add_argument("--no-gt-query", action="store_true", help="reference sensors only, no ground-truth query")
+    n.add_argument("--no-cameras", action="store_true", help="do not reference the six cameras")
+    n.add_argument("--map-mode", choices=("per-sample", "shared"), default="per-sample",
+                   help="500 m map crop per sample (paper, default) or one map per location")
+    n.add_argument("--max-samples", type=int, default=None, help="stop after this many samples")
+
+    f = sub.add_parser("from-map", help="ground-truth queries on a vector map (paper's GT-segmentation protocol)")
+    f.add_argument("map", help="vector map file")
+    f.add_argument("--format", choices=("nuscenes", "geojson", "av2", "lanelet2"), default=None,
+                   help="map format (default: guessed from the file)")
+    f.add_argument("--samples", type=int, required=True, help="number of samples")
+    f.add_argument("--level", choices=("clean", "noisy", "hard"), default="clean",
+                   help="query corruption level (default clean)")
+    f.add_argument("--frames", type=int, default=1, help="frames per sample (1 = no history)")
+    f.add_argument("--map-mode", choices=("auto", "shared", "per-sample"), default="auto",
+                   help="one shared map or a crop per sample (auto: shared when the map is small)")
+    f.add_argument("--name", default=None, help="map/sample name prefix (default: the map file's stem)")
+
+    a = sub.add_parser("av2", help="an Argoverse 2 sensor log (poses, lidar sweeps, map window)")
+    a.add_argument("logdir", help="log folder (city_SE3_egovehicle.feather, sensors/lidar/, map/)")
+    a.add_argument("--lidar", choices=("feather", "derived"), default="feather",
+                   help="reference the raw feather sweeps or derived/<ts>.npz (default feather)")
+    a.add_argument("--history", type=int, default=1, help="previous sweeps per sample (default 1)")
+
+    for sp in (n, f, a):
+        sp.add_argument("--out", required=True, help="output dataset folder")
+        sp.add_argument("--seed", type=int, default=0, help="window/pose seed (default 0)")
+        sp.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
+        sp.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+        if sp is not f:
+            sp.add_argument("--copy-sensors", action="store_true", help="copy sensor files instead of symlinking")
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    t0 = time.time()
+    with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
+        if args.dataset_command == "nuscenes":
+            from ..builders import build_nuscenes
+
+            s = build_nuscenes(args.dataroot, args.out, version=args.version, split=args.split, seed=args.seed,
+                               resolution=args.res, history=args.history, gt_query=not args.no_gt_query,
+                               cameras=not args.no_cameras, copy_sensors=args.copy_sensors,
+                               map_mode=args.map_mode, scenes=args.scenes, max_samples=args.max_samples,
+                               overwrite=args.overwrite, progress=bar.update)
+        elif args.dataset_command == "from-map":
+            from ..builders import build_from_map
+            from ..vector import read_vector_map
+
+            if args.samples < 1:
+                print("bevclassic dataset from-map: error: --samples must be >= 1", file=sys.stderr)
+                return 2
+            vmap = read_vector_map(args.map, args.format)
+            if vmap.repairs:
+                print(f"{len(vmap.repairs)} geometry repair(s) in {args.map} (see from_map.json)", file=sys.stderr)
+            bar.total = args.samples
+            s = build_from_map(vmap, args.out, samples=args.samples, level=args.level, seed=args.seed,
+                               resolution=args.res, frames=args.frames, map_mode=args.map_mode,
+                               name=args.name, overwrite=args.overwrite, progress=bar.update)
+        else:
+            from ..builders import build_av2
+
+            s = build_av2(args.logdir, args.out, seed=args.seed, resolution=args.res, history=args.history,
+                          lidar=args.lidar, copy_sensors=args.copy_sensors, overwrite=args.overwrite,
+                          progress=bar.update)
+    print(f"wrote {s.samples} samples, {s.maps} map file(s) ({s.map_mode}) to {s.root} "
+          f"in {time.time() - t0:.1f} s")
+    return 0
