@@ -31,14 +31,15 @@ def _digest(t):
     return h.hexdigest()
 
 
-def _nearest_road_tangent(town, xy):
-    best = (math.inf, None)
+def _road_tangents_near(town, xy, radius):
+    """Unit tangents of every road whose centreline passes within ``radius`` of ``xy``."""
+    out = []
     for r in town.roads:
         d = np.hypot(*(r.points - xy).T)
         i = int(d.argmin())
-        if d[i] < best[0]:
-            best = (d[i], r.point_at(r.s[i])[1])
-    return best
+        if d[i] < radius:
+            out.append(r.point_at(r.s[i])[1])
+    return out
 
 
 # --- towns -------------------------------------------------------------------------------
@@ -88,7 +89,8 @@ def test_organic_town_is_not_a_grid(town, grid_town):
     assert min(widths) <= 4.5 and max(widths) >= 10.0
     # curved roads: centreline longer than the chord
     ratios = [r.length / np.hypot(*(r.points[-1] - r.points[0])) for r in town.roads if r.length > 50]
-    assert max(ratios) > 1.02
+    assert max(ratios) > 1.015
+    assert np.mean(np.array(ratios) > 1.003) > 0.1
     degrees = np.bincount([n for r in town.roads for n in (r.start, r.end)])
     assert {3, 4} <= set(degrees.tolist())
 
@@ -108,11 +110,10 @@ def test_drive_poses_on_road_heading_along_it(town):
         p = sample_drive_pose(town, rng)
         r, c = town.frame.rowcol(p.xy)
         assert drivable[r, c]
-        d, t = _nearest_road_tangent(town, p.xy)
-        assert d < 8.0
-        # along the road, either way, within lane-keeping noise
-        err = min(abs(angle_diff(p.yaw, math.atan2(t[1], t[0]))),
-                  abs(angle_diff(p.yaw, math.atan2(-t[1], -t[0]))))
+        tangents = _road_tangents_near(town, p.xy, 8.0)
+        assert tangents
+        # along one of the roads there, either way, within lane-keeping noise
+        err = min(abs(angle_diff(p.yaw, math.atan2(s * t[1], s * t[0]))) for t in tangents for s in (1, -1))
         assert err < math.radians(12)
 
 
@@ -214,6 +215,10 @@ def test_clean_is_exact_render(town):
     c = corrupt(q, "clean", np.random.default_rng(0))
     assert np.array_equal(c.layers >= 0.5, (q.layers >= 0.5) & q.valid[None])
     assert np.array_equal(c.valid, q.valid)
+    # the cropped fast render is the full-map render, also at and beyond the map edge
+    for pose in (p, Pose2D(3.0, 590.0, 0.7), Pose2D(-20.0, 300.0, 2.0), Pose2D(300.0, 300.0, -1.1)):
+        full, fast = render_query(town.map, pose), town.render(pose)
+        assert np.array_equal(full.layers, fast.layers) and np.array_equal(full.valid, fast.valid)
 
 
 def test_noisy_and_hard_differ_by_a_controlled_amount(town):

@@ -39,7 +39,7 @@ from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import MissingExtraError
 from ..geometry import EgoFrame, Pose2D
 from ..protocol import perturbed_window, sample_rng
-from ..raster import CLASSES, render_query
+from ..raster import CLASSES
 from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context
 from .poses import OdometryNoise, odometry_rel_poses, sample_drive_pose, trajectory_back
 from .town import STYLES, Town, make_town
@@ -181,7 +181,7 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
             n_rain += rain
             ctx_level = for_context(lv, night=night, rain=rain)
             crng = sample_rng(seed, i, stream=_CORRUPT)
-            q = corrupt(render_query(town.map, pose, qframe), ctx_level, crng)
+            q = corrupt(town.render(pose, qframe), ctx_level, crng)
             qrel, qvrel = w.write_query(sid, q, write_valid=True)
             history = []
             if frames > 1:
@@ -189,7 +189,7 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
                 earlier = trajectory_back(town, pose, frames - 1, step_m, hrng)
                 rel = odometry_rel_poses(pose, earlier, hrng, odo)
                 for j, (p, rp) in enumerate(zip(earlier, rel)):
-                    hq = corrupt(render_query(town.map, p, qframe), ctx_level, crng)
+                    hq = corrupt(town.render(p, qframe), ctx_level, crng)
                     hrel, hvrel = w.write_query(f"{sid}_h{j}", hq, write_valid=True)
                     history.append(HistoryFrame(hrel, rp, hvrel))
             sensor_entry = None

@@ -64,11 +64,10 @@ def sample_drive_pose(town: Town, rng: np.random.Generator, *, heading_noise_deg
     Pose2D
         World frame; on ``drivable_area``, heading along the road.
     """
-    lengths = []
-    for r in town.roads:
-        inside = np.array([_inside(town, p, margin_m) for p in r.points[::5]])
-        lengths.append(float(inside.mean()) * r.length)
-    w = np.asarray(lengths)
+    x0, y0, x1, y1 = town.bounds
+    w = np.array([r.length * float(np.mean((r.points[:, 0] >= x0 + margin_m) & (r.points[:, 0] <= x1 - margin_m)
+                                           & (r.points[:, 1] >= y0 + margin_m) & (r.points[:, 1] <= y1 - margin_m)))
+                  for r in town.roads])
     if w.sum() <= 0:
         raise ValueError("the town has no road inside its bounds")
     w = w / w.sum()

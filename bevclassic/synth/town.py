@@ -10,7 +10,7 @@ A town is generated in two steps:
    ends. Two or three *arterials* are traced through the graph as the straightest
    walks and drawn as smooth splines, so long straight-ish multi-lane roads exist.
    Every other road is a cubic Hermite curve whose end tangents deviate up to
-   +-28 deg from the chord (curved streets); curves that would cross another road
+   +-24 deg from the chord (half of the streets; the others within +-5 deg); curves that would cross another road
    without a junction are straightened. ~12 % of junctions of degree >= 3 off the
    arterials become roundabouts. ``style="grid"``: a regular Manhattan lattice
    (100 m blocks, straight roads, every 4th road an avenue): the known hard,
@@ -166,6 +166,26 @@ class Town:
     def node_roads(self, node: int) -> list[int]:
         """Ids of the roads that touch ``node``."""
         return [i for i, r in enumerate(self.roads) if r.start == node or r.end == node]
+
+    def render(self, pose: Pose2D, frame=None):
+        """The ground-truth BEV query at ``pose``: exactly
+        :func:`~bevclassic.raster.render_query` on the whole map, but it only resamples the
+        map crop under the query (a 1 km map would otherwise be converted whole per call).
+
+        Returns
+        -------
+        BEVRaster on ``frame`` (default 100 m x 100 m at the map resolution).
+        """
+        from ..geometry import EgoFrame
+        from ..raster import render_query
+
+        frame = frame or EgoFrame.square(100.0, self.frame.resolution)
+        reach = 0.5 * math.hypot(*frame.extent_m) + 2 * self.frame.resolution
+        x0, y0, x1, y1 = self.frame.bounds
+        b = (max(x0, pose.x - reach), max(y0, pose.y - reach), min(x1, pose.x + reach), min(y1, pose.y + reach))
+        if b[2] - b[0] < self.frame.resolution or b[3] - b[1] < self.frame.resolution:
+            return render_query(self.map, pose, frame)
+        return render_query(self.map.crop(b), pose, frame)
 
     def centreline_index(self):
         """(xy (M, 2), road id (M,), arclength (M,)) of every centreline sample."""
@@ -470,8 +490,8 @@ def _build_edges(rng, nodes, edges, size_m, style, grid_axes=None):
                 e.sidewalk = 0.0 if rng.random() < 0.15 else float(rng.uniform(2.0, 3.5))
                 e.centre_style = "dashed" if rng.random() < 0.5 else "solid"
                 d = _unit(nodes[b] - nodes[a])
-                bend = rng.random() < 0.65
-                dev = math.radians(28) if bend else math.radians(6)
+                bend = rng.random() < 0.5
+                dev = math.radians(24) if bend else math.radians(5)
                 e.ta = _rot(d, rng.uniform(-dev, dev))
                 e.tb = _rot(d, rng.uniform(-dev, dev))
             E[(a, b)] = e
@@ -895,10 +915,38 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
                         cvs.polygon(blocked, _rect(c + nrm * (gap + depth / 2), t, frontage + 2, depth + 2))
                         building_polys.append(poly)
                         building_h.append(float(rng.uniform(5, 9) if rng.random() < 0.6 else rng.uniform(9, 20)))
+                        # a second row behind the first in dense parts
+                        if rng.random() < dv:
+                            d2 = float(rng.uniform(10, 24))
+                            c2 = c + nrm * (gap + depth + float(rng.uniform(2.0, 6.0)) + d2 / 2)
+                            poly2 = _rect(c2, t, float(rng.uniform(10, frontage + 4)), d2)
+                            if _free(cvs, blocked, poly2):
+                                cvs.polygon(blocked, _rect(c2, t, frontage + 2, d2 + 2))
+                                building_polys.append(poly2)
+                                building_h.append(float(rng.uniform(5, 14)))
                 s_at += frontage + float(rng.uniform(0.5, 8.0))
+    # block interiors: larger buildings (halls, courtyard blocks) where room is left
+    free_dist = cv2.distanceTransform((blocked == 0).astype(np.uint8), cv2.DIST_L2, 3) * resolution
+    cand = np.argwhere(free_dist > 9.0)
+    if len(cand):
+        _, _, _, tree = _centre_tree(roads)
+        pick = cand[rng.choice(len(cand), size=min(len(cand), int(3 * (size_m / 100.0) ** 2)), replace=False)]
+        for rr, cc in pick:
+            xy = frame.pixel_center(rr, cc)
+            dv = density[min(63, int(xy[1] / size_m * 64)), min(63, int(xy[0] / size_m * 64))]
+            if rng.random() > 0.2 + 0.8 * dv:
+                continue
+            room = float(free_dist[rr, cc])
+            _, j = tree.query(xy)
+            t = _centre_tangents(roads)[j]
+            length = float(rng.uniform(12, min(60.0, 2 * room)))
+            depth = float(rng.uniform(12, min(40.0, 2 * room)))
+            poly = _rect(xy, t, length, depth)
+            if _free(cvs, blocked, poly):
+                cvs.polygon(blocked, _rect(xy, t, length + 4, depth + 4))
+                building_polys.append(poly)
+                building_h.append(float(rng.uniform(6, 20)))
     for poly, h in zip(building_polys, building_h):
-        tmp = np.zeros((0,))
-        del tmp
         _max_poly(cvs, obstacle, poly, h)
 
     # cars parked along ~50% of minor kerbs, poles along sidewalks
@@ -948,6 +996,21 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
              | layers[CLASSES.index("divider")] | ((paint_extra > 0) & (drivable > 0)))
     return Town(MapRaster(layers, CLASSES, frame), ground, obstacle, paint, frame, tuple(roads),
                 np.asarray(nodes, float), roundabouts, int(seed), style)
+
+
+def _centre_tree(roads):
+    from scipy.spatial import cKDTree
+
+    xy = np.concatenate([r.points for r in roads])
+    return xy, None, None, cKDTree(xy)
+
+
+def _centre_tangents(roads):
+    out = []
+    for r in roads:
+        t = np.gradient(r.points, axis=0)
+        out.append(t / np.maximum(np.hypot(*t.T), 1e-9)[:, None])
+    return np.concatenate(out)
 
 
 def _roi(cvs, poly, pad=1):
