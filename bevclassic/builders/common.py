@@ -112,13 +112,33 @@ def _unknown_outside(q: BEVRaster, pose: Pose2D, bounds) -> BEVRaster:
 
 
 # --- poses on the road ---------------------------------------------------------------------
-def road_heading(drivable: np.ndarray, frame: MapFrame, xy, *, reach_m: float = 25.0,
-                 step_deg: float = 5.0) -> float:
-    """Direction (radians, in [0, pi)) of the longest drivable chord through ``xy``.
+def road_heading(drivable: np.ndarray, frame: MapFrame, xy, *, radius_m: float = 30.0,
+                 reach_m: float = 60.0, step_deg: float = 5.0) -> float:
+    """Direction (radians, in [0, pi)) of the road through ``xy``.
 
-    Rays are cast both ways at every ``step_deg`` up to ``reach_m``; on a road the
-    longest free chord runs along it (at a junction, along one of its arms).
+    The principal axis of the drivable pixels within ``radius_m`` when they are clearly
+    elongated (eigenvalue ratio > 2: a road, also near its end); otherwise (junctions,
+    squares) the longest drivable chord through ``xy``, from rays cast both ways at every
+    ``step_deg`` up to ``reach_m``.
     """
+    r0, c0 = frame.rowcol(np.asarray(xy, float))
+    k = int(round(radius_m / frame.resolution))
+    H, W = frame.shape
+    rs, cs = slice(max(0, r0 - k), min(H, r0 + k + 1)), slice(max(0, c0 - k), min(W, c0 + k + 1))
+    rr, cc = np.nonzero(drivable[rs, cs])
+    dy = -(rr + rs.start - r0).astype(float)  # rows grow southwards
+    dx = (cc + cs.start - c0).astype(float)
+    disc = dx * dx + dy * dy <= k * k
+    if disc.sum() >= 10:
+        cov = np.cov(np.stack([dx[disc], dy[disc]]))
+        evals, evecs = np.linalg.eigh(cov)
+        if evals[1] > 2.0 * max(evals[0], 1e-9):
+            v = evecs[:, 1]
+            return float(math.atan2(v[1], v[0]) % math.pi)
+    return _longest_chord(drivable, frame, xy, reach_m=reach_m, step_deg=step_deg)
+
+
+def _longest_chord(drivable, frame, xy, *, reach_m, step_deg) -> float:
     res = frame.resolution
     angles = np.radians(np.arange(0.0, 180.0, step_deg))
     t = np.arange(-reach_m, reach_m + res, res / 2)
@@ -132,7 +152,32 @@ def road_heading(drivable: np.ndarray, frame: MapFrame, xy, *, reach_m: float = 
     # free run from the centre outwards in both directions
     fwd = np.argmin(np.c_[on[:, mid:], np.zeros(len(angles), bool)], axis=1)
     back = np.argmin(np.c_[on[:, :mid + 1][:, ::-1], np.zeros(len(angles), bool)], axis=1)
-    return float(angles[int(np.argmax(fwd + back))])
+    score = fwd + back
+    # on a straight road several rays reach the limit: take the middle of the longest run
+    # of (circularly) adjacent best angles, not the first of them
+    best = score >= score.max()
+    n = len(angles)
+    if best.all():
+        return float(angles[int(np.argmax(score))])
+    start = int(np.argmin(best))          # a non-best angle: runs cannot wrap past it
+    order = (np.arange(n) + start) % n
+    runs, cur = [], []
+    for i in order:
+        if best[i]:
+            cur.append(i)
+        elif cur:
+            runs.append(cur)
+            cur = []
+    if cur:
+        runs.append(cur)
+    run = max(runs, key=len)
+    mid = run[len(run) // 2] if len(run) % 2 else None
+    if mid is not None:
+        return float(angles[mid])
+    a, b = angles[run[len(run) // 2 - 1]], angles[run[len(run) // 2]]
+    if b < a:
+        b += math.pi
+    return float(((a + b) / 2) % math.pi)
 
 
 def sample_road_pose(vmap: VectorMap, drivable: np.ndarray, frame: MapFrame, rng: np.random.Generator, *,

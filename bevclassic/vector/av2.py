@@ -7,7 +7,9 @@
 * ``pedestrian_crossings[*].edge1/edge2`` -> ``ped_crossing`` polygon between the edges.
 
 Coordinates are the city frame of the log, metres; ``z`` is dropped. The map has no
-walkway, stop line or car-park layer.
+walkway, stop line or car-park layer. An empty ``drivable_areas`` table is an error
+(there is no map); empty ``lane_segments`` / ``pedestrian_crossings`` tables are legal
+(a log on a road without crossings) and are listed in ``notes``.
 """
 from __future__ import annotations
 
@@ -57,14 +59,18 @@ def read_av2_map(path: str | Path, *, line_width_m: float = 0.15, double_width_m
     features = []
     lanes = []
 
-    def table(name: str) -> dict:
+    notes: list[str] = []
+
+    def table(name: str, *, may_be_empty: bool = False) -> dict:
         t = require_key(d, name, file=path, where="")
         if isinstance(t, list):  # some exports store tables as lists
             t = {str(r.get("id", i)) if isinstance(r, dict) else str(i): r for i, r in enumerate(t)}
         if not isinstance(t, dict):
             raise InputError("must be an object of id -> record", file=path, key=name)
-        if not t:
+        if not t and not may_be_empty:
             raise InputError("layer is present but empty", file=path, key=name)
+        if not t:
+            notes.append(f"{name} is empty")
         return t
 
     for rid, rec in table("drivable_areas").items():
@@ -76,7 +82,7 @@ def read_av2_map(path: str | Path, *, line_width_m: float = 0.15, double_width_m
             features.append(f)
 
     if "lane_segments" in d:
-        for rid, rec in table("lane_segments").items():
+        for rid, rec in table("lane_segments", may_be_empty=True).items():
             key = f"lane_segments.{rid}"
             bounds = {}
             for side in ("left", "right"):
@@ -95,7 +101,7 @@ def read_av2_map(path: str | Path, *, line_width_m: float = 0.15, double_width_m
                 lanes.append(_centerline(bounds["left"], right))
 
     if "pedestrian_crossings" in d:
-        for rid, rec in table("pedestrian_crossings").items():
+        for rid, rec in table("pedestrian_crossings", may_be_empty=True).items():
             key = f"pedestrian_crossings.{rid}"
             e1 = np.asarray(xy_list(require_key(rec, "edge1", file=path, where=key), file=path,
                                     key=f"{key}.edge1"), float)
@@ -108,4 +114,4 @@ def read_av2_map(path: str | Path, *, line_width_m: float = 0.15, double_width_m
             if f is not None:
                 features.append(f)
     return VectorMap(tuple(features), frame=f"av2:{path.stem}", source=src, repairs=tuple(repairs),
-                     lanes=tuple(lanes))
+                     lanes=tuple(lanes), notes=tuple(notes))
