@@ -339,3 +339,17 @@ def test_cli_synth_then_validate(tmp_path, capsys):
     assert main(["validate", str(out)]) == 0
     assert main(["synth", "--out", str(out), "--samples", "1", "--town-size", "500"]) == 2
     assert "already holds a dataset" in capsys.readouterr().err
+
+
+def test_lidar_sensor_hook_writes_readable_sweeps(tmp_path, town):
+    pytest.importorskip("bevclassic.lidar.simulate")
+    from bevclassic.lidar import read_point_cloud
+
+    write_dataset(tmp_path / "l", seed=4, samples=1, level="noisy", sensors=("lidar",), town=town)
+    ds, errors, _ = validate_dataset(tmp_path / "l")
+    assert errors == []
+    s = ds.samples[0]
+    cloud = read_point_cloud(ds.sensor_path(s.sensors["lidar"]), s.sensors["lidar_format"])
+    # ego frame: most returns within the lidar range around the vehicle, ground near z = 0
+    r = np.hypot(cloud.xyz[:, 0], cloud.xyz[:, 1])
+    assert len(cloud.xyz) > 1000 and np.median(r) < 60.0

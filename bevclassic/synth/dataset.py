@@ -20,8 +20,8 @@ streams, so it is identical whatever the number of samples:
   0.2 deg per step);
 * ``sensors`` (optional): ``"lidar"`` calls ``bevclassic.lidar.simulate_sweep`` and
   stores ``sensors/<id>_lidar.bin`` in the ego frame (``nuscenes_bin``: float32 x, y,
-  z, intensity, ring; ``kitti_bin`` when the simulator gives no ring); ``"camera"`` calls ``bevclassic.camera.simulate.simulate_cameras`` (see
-  :func:`_camera_entries` for the expected return value) and stores JPEGs.
+  z, intensity, ring; ``kitti_bin`` when the simulator gives no ring); ``"camera"`` calls ``bevclassic.camera.simulate.simulate_cameras`` and stores
+  the shots with ``bevclassic.camera.simulate.write_camera_files`` (JPEGs + K, T_ego_cam).
 
 A ``synth.json`` next to ``dataset.json`` records the generator settings, so any
 dataset can be regenerated exactly.
@@ -79,28 +79,11 @@ def _lidar_hook():
 
 def _camera_hook():
     try:
-        from ..camera.simulate import simulate_cameras
+        from ..camera.simulate import simulate_cameras, write_camera_files
     except (ImportError, AttributeError) as e:
         raise MissingExtraError("sensors=('camera',) needs bevclassic.camera.simulate.simulate_cameras, "
                                 f"which could not be imported ({e})") from e
-    return simulate_cameras
-
-
-def _camera_entries(out: Path, sid: str, shots) -> list[dict]:
-    """Store simulated camera images; ``shots`` is an iterable of objects with ``name``
-    (str), ``image`` ((H, W, 3) uint8 RGB), ``K`` (3, 3) and ``T_ego_cam`` (4, 4)."""
-    import cv2
-
-    entries = []
-    for shot in shots:
-        rel = f"sensors/{sid}_{shot.name}.jpg"
-        (out / "sensors").mkdir(parents=True, exist_ok=True)
-        img = np.ascontiguousarray(np.asarray(shot.image)[..., ::-1])
-        if not cv2.imwrite(str(out / rel), img, [cv2.IMWRITE_JPEG_QUALITY, 92]):
-            raise OSError(f"could not write {out / rel}")
-        entries.append({"name": str(shot.name), "image": rel, "K": np.asarray(shot.K, float).tolist(),
-                        "T_ego_cam": np.asarray(shot.T_ego_cam, float).tolist()})
-    return entries
+    return simulate_cameras, write_camera_files
 
 
 def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 1,
@@ -211,8 +194,9 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
                     sensor_entry.update({"lidar": rel_l, "lidar_format": fmt,
                                          "T_ego_lidar": np.eye(4).tolist()})
                 if camera is not None:
-                    shots = camera(town, pose, night=night, rain=rain, rng=srng)
-                    sensor_entry["cameras"] = _camera_entries(out, sid, shots)
+                    simulate_cameras, write_camera_files = camera
+                    shots = simulate_cameras(town, pose, night=night, rain=rain, rng=srng)
+                    sensor_entry["cameras"] = write_camera_files(out, sid, shots)
             w.add_sample(Sample(id=sid, map=map_rel, window=window, pose=pose, query=qrel,
                                 query_resolution_m=resolution, history=tuple(history),
                                 context={"night": night, "rain": rain}, sensors=sensor_entry,
