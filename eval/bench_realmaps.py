@@ -1,0 +1,150 @@
+"""Real maps against real data: alignment of lidar ground points, class coverage, speed.
+
+Writes ``eval/results/realmaps.md``. Reproduce with::
+
+    .venv/bin/python eval/bench_realmaps.py [--data ../shared/data]
+
+Checks (the real data is read from BEVCLASSIC_DATA or ../shared/data, never copied):
+
+1. Argoverse 2: every sweep's ground points (``is_ground`` or the log's ground-height
+   surface) put into the city frame with the ground-truth pose; fraction on the AV2
+   ``drivable_areas``; the same with the pose shifted sideways / rotated, and the
+   lateral offset that maximises the fraction (should be ~0 when the map lines up).
+2. nuScenes keyframe: LIDAR_TOP ground points (lidar2ego, ego2global) on the
+   drivable-area GeoJSON of singapore-onenorth; same controls.
+3. Lanelet2 Karlsruhe: pixels per class of the whole map at 0.5 m/px (every class
+   must be non-empty) and the committed picture of a 500 m window
+   (``maps/karlsruhe_500m.png``).
+4. Rasterization time (one core, ``time.process_time``) of each whole map at 0.5 m/px.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bevclassic.geometry import Pose2D  # noqa: E402
+from bevclassic.vector import map_frame_for, rasterize, read_vector_map  # noqa: E402
+from bevclassic.vector.checks import av2_ground_points, nuscenes_ground_points  # noqa: E402
+from bevclassic.viz import colorize, save_rgb  # noqa: E402
+
+AV2 = "av2-pit-7fab2350"
+AV2_MAP = "map/log_map_archive_7fab2350-7eaf-3b7e-a39d-6937a4c1bede____PIT_city_47896.json"
+NUS = "nuscenes-onenorth-0061"
+L2 = "lanelet2-karlsruhe/mapping_example.osm"
+#: a 500 m window of the Karlsruhe map holding five of its six classes (the stop lines
+#: of this map lie in clusters without lanelets)
+L2_WINDOW = (-1047.5, 21.0, -547.5, 521.0)
+
+
+def alignment_profile(xy: np.ndarray, T: np.ndarray, vmap, *, res: float = 0.25) -> dict:
+    """Fraction of ground points on drivable area at the truth and under pose errors."""
+    pose = Pose2D.from_matrix(T)
+    ego = pose.inverse().transform(xy)
+    r = float(np.abs(ego).max()) + 10
+    frame = map_frame_for((pose.x - r, pose.y - r, pose.x + r, pose.y + r), res)
+    lay = rasterize(vmap, frame, classes=("drivable_area",)).layers[0]
+
+    def frac(err: Pose2D) -> float:
+        rc = frame.rowcol((pose @ err).transform(ego))
+        H, W = frame.shape
+        ok = (rc[:, 0] >= 0) & (rc[:, 0] < H) & (rc[:, 1] >= 0) & (rc[:, 1] < W)
+        v = np.zeros(len(rc), bool)
+        v[ok] = lay[rc[ok, 0], rc[ok, 1]]
+        return float(v.mean())
+
+    lateral = {float(d): frac(Pose2D(0, float(d), 0)) for d in np.arange(-6, 6.01, 0.5)}
+    return {"gt": frac(Pose2D.identity()), "lat+3": frac(Pose2D(0, 3, 0)), "lat-3": frac(Pose2D(0, -3, 0)),
+            "rot90": frac(Pose2D(0, 0, math.pi / 2)), "rot180": frac(Pose2D(0, 0, math.pi)),
+            "best_lateral": max(lateral, key=lateral.get), "n": len(xy)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA", str(REPO.parent / "shared" / "data")))
+    ap.add_argument("--out", default=str(REPO / "eval" / "results" / "realmaps.md"))
+    args = ap.parse_args(argv)
+    data = Path(args.data)
+    lines = ["# Real maps against real data", "",
+             "Command: `.venv/bin/python eval/bench_realmaps.py` "
+             "(data from `BEVCLASSIC_DATA` or `../shared/data`; nothing is copied into the repo).", ""]
+
+    # 1 + 2: ground points on drivable area
+    lines += ["## Lidar ground points on the mapped drivable area (ground-truth pose)", "",
+              "Ground points within 50 m of the vehicle, put into the map frame with the ground-truth pose. "
+              "Controls: the same points with the pose shifted 3 m sideways or turned by 90/180 deg, and the "
+              "lateral shift (-6..6 m, 0.5 m steps) that maximises the fraction.", "",
+              "| data | ground points (how) | on drivable at GT | lateral +3 m | lateral -3 m | turned 90 deg "
+              "| best lateral shift |", "|---|---|---|---|---|---|---|"]
+    av2 = data / AV2
+    vm_av2 = read_vector_map(av2 / AV2_MAP, "av2")
+    for ts in sorted(int(p.stem) for p in (av2 / "derived").glob("*.npz")):
+        for use_labels in (True, False):
+            xy, T, how = av2_ground_points(av2, ts, use_labels=use_labels)
+            if not use_labels and how == "is_ground":
+                continue
+            if use_labels is False and how != "ground-height surface":
+                continue
+            p = alignment_profile(xy, T, vm_av2)
+            lines.append(f"| AV2 sweep {ts} | {p['n']} ({how}) | {p['gt']:.3f} | {p['lat+3']:.3f} | "
+                         f"{p['lat-3']:.3f} | {p['rot90']:.3f} | {p['best_lateral']:+.1f} m |")
+            if how != "is_ground":
+                break
+    nus_map = read_vector_map(data / NUS / "maps" / "onenorth_drivable_area.json", "geojson")
+    xy, E = nuscenes_ground_points(data / NUS / "sample")
+    p = alignment_profile(xy, E, nus_map)
+    lines.append(f"| nuScenes keyframe (onenorth) | {p['n']} (abs(z_ego) < 0.1 m) | {p['gt']:.3f} | "
+                 f"{p['lat+3']:.3f} | {p['lat-3']:.3f} | {p['rot90']:.3f} | {p['best_lateral']:+.1f} m |")
+    lines += ["", "AV2 `drivable_areas` end at the curb, so the ground points of sidewalks, driveways and "
+              "parking lots (about a third of the ground within 50 m in this street) are off the drivable area "
+              "even at the exact pose; the nuScenes drivable area includes more of the road-side. The check that "
+              "matters is the drop under lateral shifts and rotations and the peak at ~0 m lateral shift. "
+              "Along the road a drivable-area-only check is blind (shifting the points along a straight road "
+              "changes little): the same ambiguity a localizer faces on long straight roads.", ""]
+
+    # 3: Lanelet2 classes
+    l2 = read_vector_map(data / L2, "lanelet2")
+    t0 = time.process_time()
+    full = rasterize(l2, map_frame_for(l2.bounds, 0.5))
+    t_l2 = time.process_time() - t0
+    px = full.layers.reshape(len(full.classes), -1).sum(1)
+    win = rasterize(l2, map_frame_for(L2_WINDOW, 0.5))
+    wpx = win.layers.reshape(len(win.classes), -1).sum(1)
+    pic = save_rgb(REPO / "maps" / "karlsruhe_500m.png", colorize(win.layers, win.classes))
+    lines += ["## Lanelet2 Karlsruhe: every class in the raster", "",
+              f"Map frame `{l2.frame}` (local tangent plane), extent "
+              f"{l2.bounds[2] - l2.bounds[0]:.0f} m x {l2.bounds[3] - l2.bounds[1]:.0f} m, "
+              f"{len(l2.repairs)} geometry repair(s): " + "; ".join(l2.repairs), "",
+              "| class | features | pixels, whole map (0.5 m/px) | pixels, 500 m window |", "|---|---|---|---|"]
+    counts = l2.count()
+    for c, n, m in zip(full.classes, px, wpx):
+        lines.append(f"| {c} | {counts[c]} | {int(n)} | {int(m)} |")
+    lines += ["", f"Picture of the 500 m window {list(L2_WINDOW)}: `{pic.relative_to(REPO)}`. "
+              "The map's stop lines lie in marking-only clusters without lanelets, so no 500 m window holds "
+              "all six classes; the whole map does.", ""]
+
+    # 4: speed
+    lines += ["## Rasterization time (whole map, 0.5 m/px, one core)", "", "| map | size (px) | CPU s |",
+              "|---|---|---|", f"| Lanelet2 Karlsruhe | {full.frame.shape[1]} x {full.frame.shape[0]} | {t_l2:.2f} |"]
+    for name, path, fmt in (("AV2 PIT log map", av2 / AV2_MAP, "av2"),
+                            ("nuScenes onenorth drivable (GeoJSON)", data / NUS / "maps" / "onenorth_drivable_area.json", "geojson"),
+                            ("nuScenes holland village drivable (GeoJSON)", data / NUS / "maps" / "holland_village_drivable_area.json", "geojson")):
+        vm = read_vector_map(path, fmt)
+        t0 = time.process_time()
+        r = rasterize(vm, map_frame_for(vm.bounds, 0.5))
+        lines.append(f"| {name} | {r.frame.shape[1]} x {r.frame.shape[0]} | {time.process_time() - t0:.2f} |")
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
