@@ -55,6 +55,9 @@ class SegmentConfig:
         used when no lidar seed is given.
     road_k : colour tolerance in robust sigmas (L, a, b).
     road_floor : minimum tolerance (L, a, b units).
+    road_mode_halfwidth : seed pixels farther than this (L units) from the seed's
+        dominant lightness are dropped before the colour model is fitted.
+    road_min_area_m2 : road-coloured regions not touching the seed are kept from this area.
     road_texture_max : local std of L (1 m window) above this is not road.
     road_close_m : closing of the road mask (fills markings and small gaps).
     marking_road_margin_m, marking_on_road_fraction : a marking component is kept when
@@ -83,10 +86,12 @@ class SegmentConfig:
     stop_max_angle_deg: float = 20.0
     divider_min_length_m: float = 1.0
     divider_min_elongation: float = 3.0
-    road_seed_box_m: tuple[float, float, float] = (4.0, 14.0, 1.5)
-    road_k: tuple[float, float, float] = (3.0, 4.0, 4.0)
-    road_floor: tuple[float, float, float] = (6.0, 3.0, 3.0)
+    road_seed_box_m: tuple[float, float, float] = (4.0, 10.0, 1.2)
+    road_k: tuple[float, float, float] = (3.5, 4.0, 4.0)
+    road_floor: tuple[float, float, float] = (7.0, 4.0, 4.0)
     road_texture_max: float = 9.0
+    road_mode_halfwidth: float = 8.0
+    road_min_area_m2: float = 40.0
     road_close_m: float = 1.0
     marking_full_fraction: float = 0.25
     marking_road_margin_m: float = 1.0
@@ -320,6 +325,14 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
         s = s & valid & ~marking
         if s.sum() < 50:
             continue
+        # keep the dominant lightness mode: a seed box can straddle a sidewalk or paint
+        Ls = lab[..., 0][s]
+        hist, edges = np.histogram(Ls, bins=50, range=(0, 100))
+        hist = np.convolve(hist, np.ones(3), "same")
+        mode = 0.5 * (edges[np.argmax(hist)] + edges[np.argmax(hist) + 1])
+        s = s & (np.abs(lab[..., 0] - mode) <= config.road_mode_halfwidth)
+        if s.sum() < 50:
+            continue
         seed |= s
         med = np.array([np.median(lab[..., i][s]) for i in range(3)])
         mad = np.array([1.4826 * np.median(np.abs(lab[..., i][s] - med[i])) for i in range(3)])
@@ -337,7 +350,11 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
     n, lab_img = cv2.connectedComponents(cand, connectivity=8)
     hit = np.unique(lab_img[seed & (cand > 0)])
     hit = hit[hit > 0]
-    road = np.isin(lab_img, hit) & valid
+    # the ground next to the car is unseen, so a side road may touch the seed only
+    # through that hole: large road-coloured regions count too
+    area = np.bincount(lab_img.ravel(), minlength=n)
+    big = np.flatnonzero(area >= config.road_min_area_m2 / res ** 2)
+    road = np.isin(lab_img, np.union1d(hit, big[big > 0])) & valid
     return road
 
 
