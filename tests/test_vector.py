@@ -245,3 +245,23 @@ def test_lanelet2_missing_node_and_bad_xml(tmp_path):
     p.write_text("<osm><node id='1' lat='49' lon='8'></osm>")
     with pytest.raises(InputError, match="t.osm:1.*malformed OSM XML"):
         read_vector_map(p, "lanelet2")
+
+
+def test_demo_map_round_trips_and_matches_the_committed_raster(tmp_path):
+    from pathlib import Path
+
+    from bevclassic.raster import read_bitmask_png
+    from bevclassic.vector.demo import demo_map
+    from bevclassic.vector.geojson import write_geojson
+
+    vm = demo_map()
+    assert all(n > 0 for n in vm.count().values())
+    back = read_vector_map(write_geojson(vm, tmp_path / "d.geojson"))
+    assert back.count() == vm.count()
+    frame = map_frame_for(vm.bounds, 0.5)
+    a, b = rasterize(vm, frame), rasterize(back, frame)
+    assert np.array_equal(a.layers, b.layers)
+    committed = Path(__file__).resolve().parents[1] / "maps" / "demo_town.png"
+    assert np.array_equal(read_bitmask_png(committed, len(CLASSES)), a.layers)
+    assert not a.layer("carpark_area")[frame.rowcol(np.array([170.0, 220.0]))[0],
+                                       frame.rowcol(np.array([170.0, 220.0]))[1]]  # island hole

@@ -118,3 +118,29 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
     notes = tuple(f"skipped {n} feature(s) of {k!r}" for k, n in sorted(skipped.items()))
     return VectorMap(tuple(features), frame=f"geojson:{path.stem}", source=src, repairs=tuple(repairs),
                      notes=notes)
+
+
+def write_geojson(vmap: VectorMap, path: str | Path) -> Path:
+    """Write ``vmap`` as a GeoJSON FeatureCollection that :func:`read_geojson` reads back
+    (class in ``properties.layer``, lines with ``width_m`` and ``dashed``)."""
+    import json
+
+    from shapely.geometry import mapping
+
+    from .model import AreaFeature
+
+    feats = []
+    for f in vmap.features:
+        props = {"layer": f.cls, "id": f.id}
+        if not isinstance(f, AreaFeature):
+            props["width_m"] = f.width_m
+            if f.dash_m is not None:
+                props["dashed"] = True
+        geom = mapping(f.geometry)
+        feats.append({"type": "Feature", "properties": props,
+                      "geometry": json.loads(json.dumps(geom, default=list))})
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"type": "FeatureCollection", "name": vmap.frame, "features": feats},
+                               separators=(",", ":")) + "\n")
+    return path
