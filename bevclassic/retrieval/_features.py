@@ -147,11 +147,19 @@ class MapCanvas:
         Geometry of the canvas; the window starts ``pad`` pixels in from every edge.
     pad : int
         Border in pixels (half a template plus any extra search margin).
+    valid : (H, W) float32
+        Fraction of each canvas pixel covered by the map raster (0 = unknown map).
     """
 
     channels: np.ndarray
     frame: MapFrame
     pad: int
+    valid: np.ndarray
+
+    @property
+    def complete(self) -> bool:
+        """True when the map covers the whole canvas."""
+        return bool(self.valid.min() >= 1.0 - 1e-6)
 
 
 def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequence[ChannelSpec], *,
@@ -173,7 +181,7 @@ def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequenc
     frame = MapFrame((cx0, cy1 - nrows * resolution, cx0 + ncols * resolution, cy1), resolution)
     feats = channel_stack(window.layers.astype(np.float32), window.classes, specs,
                           resolution=res, edge_sigma_m=edge_sigma_m)
-    fine = np.zeros((len(specs), nrows * f, ncols * f), np.float32)
+    fine = np.zeros((len(specs) + 1, nrows * f, ncols * f), np.float32)
     # paste the raster into the fine canvas at its pixel offset
     c_off = int(round((mx0 - cx0) / res))
     r_off = int(round((cy1 - my1) / res))
@@ -181,8 +189,10 @@ def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequenc
     r0, c0 = max(0, r_off), max(0, c_off)
     r1, c1 = min(fine.shape[1], r_off + H), min(fine.shape[2], c_off + W)
     if r1 > r0 and c1 > c0:
-        fine[:, r0:r1, c0:c1] = feats[:, r0 - r_off:r1 - r_off, c0 - c_off:c1 - c_off]
-    return MapCanvas(block_mean(fine, f), frame, pad)
+        fine[:-1, r0:r1, c0:c1] = feats[:, r0 - r_off:r1 - r_off, c0 - c_off:c1 - c_off]
+        fine[-1, r0:r1, c0:c1] = 1.0
+    out = block_mean(fine, f)
+    return MapCanvas(out[:-1], frame, pad, out[-1])
 
 
 @dataclass(frozen=True, eq=False)

@@ -36,21 +36,27 @@ def _corr(tspec: np.ndarray, mspec: np.ndarray, shape, out) -> np.ndarray:
 
 def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
                fft_shape: tuple[int, int], out_shape: tuple[int, int],
-               min_var: float = 1e-4) -> np.ndarray:
+               map_valid_spec: np.ndarray | None = None, min_var: float = 1e-4) -> np.ndarray:
     """Per-channel normalized cross-correlation summed over the template's weight only.
 
     ``NCC = (sum w q m - sum w q * sum w m / N) / sqrt(var_q * var_m)`` with every sum
     taken over the weighted support ``w`` (Padfield, "Masked object registration in
-    the Fourier domain"), so unknown query pixels neither match nor mismatch.
+    the Fourier domain"), so unknown query pixels neither match nor mismatch. With
+    ``map_valid_spec`` the support is also restricted to where the map is known
+    (``w(x) v(p + x)``), which costs ``2K + 1`` more inverse FFTs, and the NCC is
+    scaled by the known fraction of the support (unknown map is no evidence either
+    way, so a small overlap cannot look as good as a full one).
 
     Parameters
     ----------
     map_spec, map_sq_spec : complex, (K, Fh, Fw//2+1) or (R, K, Fh, Fw//2+1)
-        Spectra of the map channels and of their squares.
+        Spectra of the map channels (zero where the map is unknown) and of their squares.
     vals : (R, K, S, S) float32, template values premultiplied by ``wts``
     wts : (R, S, S) or (R, K, S, S) float32, template weights in [0, 1] (shared by all
         channels, or one per channel)
     fft_shape, out_shape : FFT size and the number of valid offsets kept.
+    map_valid_spec : complex, (Fh, Fw//2+1) or (R, 1, Fh, Fw//2+1), optional
+        Spectrum of the map's validity (1 known, 0 unknown).
     min_var : float
         Per-pixel variance below which a channel is flat (NCC 0 there).
 
@@ -59,23 +65,32 @@ def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, 
     (R, K, oh, ow) float32 NCC in [-1, 1].
     """
     w4 = wts if wts.ndim == 4 else wts[:, None]
-    n = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)  # (R, 1 or K)
-    sq = vals.sum((2, 3), dtype=np.float64)  # (R, K)
     with np.errstate(divide="ignore", invalid="ignore"):
-        qsq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).sum((2, 3), dtype=np.float64)
-    var_q = qsq - sq ** 2 / n  # (R, K), N x variance
+        qq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).astype(np.float32)
     tv = template_spectrum(vals, fft_shape)
     tw = template_spectrum(w4, fft_shape)
     a = _corr(tv, map_spec, fft_shape, out_shape)
     b = _corr(tw, map_spec, fft_shape, out_shape)
     b2 = _corr(tw, map_sq_spec, fft_shape, out_shape)
-    nn = n[..., None, None].astype(np.float32)
-    num = a - (sq / n).astype(np.float32)[..., None, None] * b
+    if map_valid_spec is None:
+        n = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)  # (R, 1 or K)
+        sq = vals.sum((2, 3), dtype=np.float64)  # (R, K)
+        nn = n[..., None, None].astype(np.float32)
+        sq = (sq[..., None, None]).astype(np.float32)
+        qsq = qq.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
+    else:
+        nn = np.maximum(_corr(tw, map_valid_spec, fft_shape, out_shape), 1e-3)
+        sq = _corr(tv, map_valid_spec, fft_shape, out_shape)
+        qsq = _corr(template_spectrum(qq, fft_shape), map_valid_spec, fft_shape, out_shape)
+    num = a - sq / nn * b
     var_m = b2 - b * b / nn
-    vq = var_q.astype(np.float32)[..., None, None]
-    ok = (var_m > min_var * nn) & (vq > min_var * nn)
-    den = np.sqrt(np.maximum(var_m, 1e-12) * np.maximum(vq, 1e-12))
-    return np.where(ok, num / den, 0.0).astype(np.float32)
+    var_q = qsq - sq * sq / nn
+    ok = (var_m > min_var * nn) & (var_q > min_var * nn)
+    den = np.sqrt(np.maximum(var_m, 1e-12) * np.maximum(var_q, 1e-12))
+    out = np.where(ok, num / den, 0.0).astype(np.float32)
+    if map_valid_spec is not None:
+        out *= np.clip(nn / np.maximum(w4.sum((2, 3))[..., None, None], 1e-6), 0.0, 1.0)
+    return out
 
 
 def combine(ncc: np.ndarray, weights: np.ndarray, active: np.ndarray) -> np.ndarray:

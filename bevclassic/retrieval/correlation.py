@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import to_mapping
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -45,7 +44,9 @@ class CorrelationIndex:
     canvas : (K, H, W) float32 map channels on the padded canvas
     frame : MapFrame of the canvas
     pad : int, border pixels (half a template)
-    spec, spec_sq : complex64 spectra of the channels and their squares
+    valid : (H, W) float32, where the map is known on the canvas
+    spec, spec_sq, spec_valid : complex64 spectra of the channels, their squares and
+        ``valid`` (``spec_valid`` is None when the map covers the whole canvas)
     """
 
     grid: SearchGrid
@@ -53,8 +54,10 @@ class CorrelationIndex:
     canvas: np.ndarray
     frame: MapFrame
     pad: int
+    valid: np.ndarray = field(repr=False)
     spec: np.ndarray = field(repr=False)
     spec_sq: np.ndarray = field(repr=False)
+    spec_valid: np.ndarray | None = field(repr=False)
 
     method = "correlation"
 
@@ -72,18 +75,19 @@ class CorrelationIndex:
     def build(cls, grid: SearchGrid, specs, canvas: F.MapCanvas) -> "CorrelationIndex":
         shape = canvas.channels.shape[1:]
         return cls(grid, tuple(s.name for s in specs), canvas.channels, canvas.frame, canvas.pad,
-                   rspectrum(canvas.channels, shape), rspectrum(canvas.channels ** 2, shape))
+                   canvas.valid, rspectrum(canvas.channels, shape), rspectrum(canvas.channels ** 2, shape),
+                   None if canvas.complete else rspectrum(canvas.valid, shape))
 
     def save(self, path: str | Path) -> None:
         meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
                 "bounds": list(self.frame.bounds), "resolution": self.frame.resolution, "pad": self.pad}
-        C.save_npz(path, meta, {"canvas": self.canvas})
+        C.save_npz(path, meta, {"canvas": self.canvas, "valid": self.valid})
 
     @classmethod
     def load(cls, path: str | Path) -> "CorrelationIndex":
         meta, arrays = C.load_npz(path, cls.method)
         canvas = F.MapCanvas(arrays["canvas"], MapFrame(tuple(meta["bounds"]), meta["resolution"]),
-                             int(meta["pad"]))
+                             int(meta["pad"]), arrays["valid"])
         specs = [F.ChannelSpec(n, (), False, 1.0) for n in meta["channels"]]
         return cls.build(C.grid_from_meta(meta["grid"]), specs, canvas)
 
@@ -165,7 +169,7 @@ class CorrelationRetriever:
             ys = yaws[k:k + cfg.rotation_chunk]
             vals, wts = F.templates(q, ys, resolution=cfg.resolution, size=size, radius_m=cfg.radius_m)
             ncc = masked_ncc(index.spec, index.spec_sq, vals, wts, fft_shape=index.fft_shape,
-                             out_shape=pos.shape)
+                             out_shape=pos.shape, map_valid_spec=index.spec_valid)
             vol[k:k + len(ys)] = combine(ncc, weights, active)
         return vol, yaws
 

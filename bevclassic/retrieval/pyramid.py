@@ -52,6 +52,7 @@ class PyramidIndex:
     coarse : (K, Hc, Wc) float32 whitened map channels on the coarse canvas
     coarse_frame : MapFrame, coarse_pad : int
     fine : (K, Hf, Wf) float32 map channels on the fine canvas
+    fine_valid : (Hf, Wf) float32, where the map is known on the fine canvas
     fine_frame : MapFrame, fine_pad : int
         The fine canvas is padded by half a template plus ``fine_extra`` pixels.
     fine_extra : int
@@ -64,6 +65,7 @@ class PyramidIndex:
     coarse_frame: MapFrame
     coarse_pad: int
     fine: np.ndarray
+    fine_valid: np.ndarray
     fine_frame: MapFrame
     fine_pad: int
     fine_extra: int
@@ -72,10 +74,10 @@ class PyramidIndex:
     method = "pyramid"
 
     @classmethod
-    def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine, fine_frame, fine_pad,
+    def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine, fine_valid, fine_frame, fine_pad,
               fine_extra) -> "PyramidIndex":
-        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, fine_frame, fine_pad,
-                   fine_extra, rspectrum(coarse, coarse.shape[1:]))
+        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, fine_valid, fine_frame,
+                   fine_pad, fine_extra, rspectrum(coarse, coarse.shape[1:]))
 
     def positions(self, level: str) -> C.Positions:
         frame, pad = (self.coarse_frame, self.coarse_pad) if level == "coarse" else \
@@ -89,14 +91,14 @@ class PyramidIndex:
                 "coarse_pad": self.coarse_pad, "fine_bounds": list(self.fine_frame.bounds),
                 "fine_res": self.fine_frame.resolution, "fine_pad": self.fine_pad,
                 "fine_extra": self.fine_extra}
-        C.save_npz(path, meta, {"coarse": self.coarse, "fine": self.fine})
+        C.save_npz(path, meta, {"coarse": self.coarse, "fine": self.fine, "fine_valid": self.fine_valid})
 
     @classmethod
     def load(cls, path: str | Path) -> "PyramidIndex":
         meta, a = C.load_npz(path, cls.method)
         return cls.build(C.grid_from_meta(meta["grid"]), meta["channels"], a["coarse"],
                          MapFrame(tuple(meta["coarse_bounds"]), meta["coarse_res"]), int(meta["coarse_pad"]),
-                         a["fine"], MapFrame(tuple(meta["fine_bounds"]), meta["fine_res"]),
+                         a["fine"], a["fine_valid"], MapFrame(tuple(meta["fine_bounds"]), meta["fine_res"]),
                          int(meta["fine_pad"]), int(meta["fine_extra"]))
 
 
@@ -153,13 +155,14 @@ class PyramidRetriever:
         coarse = F.map_canvas(window, grid.window, self.specs, resolution=cfg.coarse_resolution,
                               pad=sc // 2, edge_sigma_m=cfg.edge_sigma_m)
         disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
-        white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor)
+        # unknown map (outside the raster) is whitened to 0: it neither matches nor mismatches
+        white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
         sf = F.template_size(cfg.fine_resolution, cfg.radius_m)
         extra = int(math.ceil(cfg.fine_search_m / cfg.fine_resolution)) + 1
         fine = F.map_canvas(window, grid.window, self.specs, resolution=cfg.fine_resolution,
                             pad=sf // 2 + extra, edge_sigma_m=cfg.edge_sigma_m)
         return PyramidIndex.build(grid, [s.name for s in self.specs], white, coarse.frame, coarse.pad,
-                                  fine.channels, fine.frame, fine.pad, extra)
+                                  fine.channels, fine.valid, fine.frame, fine.pad, extra)
 
     # -- query ---------------------------------------------------------------------------
     def retrieve(self, query: BEVRaster, index: PyramidIndex) -> Retrieval:
@@ -214,7 +217,9 @@ class PyramidRetriever:
         span = 2 * t + 1
         size = sf + 2 * t
         fft_shape = (sfft.next_fast_len(size, real=True),) * 2
-        centres, yaws_all, patches = [], [], []
+        if not pairs:
+            return []
+        centres, yaws_all, patches, known = [], [], [], []
         patch_of = {}
         e = index.fine_extra
         for _, i, j, yaw in pairs:
@@ -223,15 +228,27 @@ class PyramidRetriever:
                 patch_of[(fi, fj)] = len(patches)
                 r0, c0 = e + fi - t, e + fj - t
                 patches.append(index.fine[:, r0:r0 + size, c0:c0 + size])
+                known.append(index.fine_valid[r0:r0 + size, c0:c0 + size])
             centres.append((fi, fj))
             yaws_all.extend(yaw + offs)
         patches = np.stack(patches)
+        known = np.stack(known)
         spec = rspectrum(patches, fft_shape)
         spec_sq = rspectrum(patches * patches, fft_shape)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         vals, wts = F.templates(qf, yaws_all, resolution=cfg.fine_resolution, size=sf, radius_m=cfg.radius_m)
-        ncc = masked_ncc(spec[which], spec_sq[which], vals, wts, fft_shape=fft_shape, out_shape=(span, span))
-        score = combine(ncc, weights, active).reshape(len(pairs), len(offs), span, span)
+        score = np.empty((len(which), span, span), np.float32)
+        edge = known.min((1, 2))[which] < 1.0 - 1e-6
+        for sel in (~edge, edge):  # patches reaching past the map get the map-masked NCC
+            if not sel.any():
+                continue
+            kw = {}
+            if sel is edge:
+                kw["map_valid_spec"] = rspectrum(known, fft_shape)[which[sel]][:, None]
+            ncc = masked_ncc(spec[which[sel]], spec_sq[which[sel]], vals[sel], wts[sel],
+                             fft_shape=fft_shape, out_shape=(span, span), **kw)
+            score[sel] = combine(ncc, weights, active)
+        score = score.reshape(len(pairs), len(offs), span, span)
         out = []
         step = math.radians(cfg.fine_step_deg)
         for p, (fi, fj) in enumerate(centres):

@@ -1,0 +1,217 @@
+"""Coarse retrievers on a small hand-drawn town: known poses must come back in their cell."""
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+
+from bevclassic.config import from_mapping
+from bevclassic.errors import ConfigError, InputError
+from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
+from bevclassic.grid import SearchGrid
+from bevclassic.raster import CLASSES, BEVRaster, MapRaster, render_query
+from bevclassic.retrieval.correlation import CorrelationIndex, CorrelationRetriever
+from bevclassic.retrieval.descriptors import DescriptorRetriever
+from bevclassic.retrieval.pyramid import PyramidIndex, PyramidRetriever
+
+RETRIEVERS = {"pyramid": PyramidRetriever, "correlation": CorrelationRetriever,
+              "descriptors": DescriptorRetriever}
+
+
+def toy_town(seed: int = 3, size_m: float = 400.0, res: float = 0.5) -> MapRaster:
+    """A jittered street grid with irregular widths, kerbs, markings and carparks (cv2)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    n = int(size_m / res)
+    px = lambda m: int(round(m / res))  # noqa: E731
+    nodes = {(i, j): np.array([30 + 75 * i, 30 + 75 * j], float) + rng.uniform(-22, 22, 2)
+             for i in range(6) for j in range(6)}
+    edges = [((i, j), (i + di, j + dj)) for (i, j) in nodes for di, dj in ((1, 0), (0, 1))
+             if (i + di, j + dj) in nodes and rng.random() < 0.72]
+    L = {c: np.zeros((n, n), np.uint8) for c in CLASSES}
+    widths = [float(rng.choice([6.0, 7.0, 9.0, 12.0])) for _ in edges]
+    to_px = lambda p: (int(round(p[0] / res)), int(round((size_m - p[1]) / res)))  # noqa: E731
+    for (a, b), w in zip(edges, widths):
+        cv2.line(L["walkway"], to_px(nodes[a]), to_px(nodes[b]), 1, px(w + 6))
+    for (a, b), w in zip(edges, widths):
+        pa, pb = nodes[a], nodes[b]
+        cv2.line(L["drivable_area"], to_px(pa), to_px(pb), 1, px(w))
+        d = (pb - pa) / np.linalg.norm(pb - pa)
+        if w >= 9:  # dashed centre line
+            length = np.linalg.norm(pb - pa)
+            for s in np.arange(8, length - 8, 9.0):
+                cv2.line(L["divider"], to_px(pa + d * s), to_px(pa + d * (s + 3)), 1, 1)
+        if rng.random() < 0.5:  # a zebra crossing near one end
+            c = pa + d * 10
+            nrm = np.array([-d[1], d[0]])
+            cv2.line(L["ped_crossing"], to_px(c - nrm * w / 2), to_px(c + nrm * w / 2), 1, px(3))
+            cv2.line(L["stop_line"], to_px(c + d * 3 - nrm * w / 2), to_px(c + d * 3), 1, 1)
+    for _ in range(7):
+        c = rng.uniform(20, size_m - 60, 2)
+        wh = rng.uniform(20, 45, 2)
+        cv2.rectangle(L["carpark_area"], to_px(c), to_px(c + wh), 1, -1)
+    for c in ("ped_crossing", "stop_line", "divider"):
+        L[c] &= L["drivable_area"]
+    L["walkway"] &= 1 - L["drivable_area"]
+    L["carpark_area"] &= 1 - L["drivable_area"] & 1 - L["walkway"]
+    layers = np.stack([L[c] for c in CLASSES]).astype(bool)
+    return MapRaster(layers, CLASSES, MapFrame((0.0, 0.0, size_m, size_m), res))
+
+
+@pytest.fixture(scope="module")
+def town() -> MapRaster:
+    return toy_town()
+
+
+@pytest.fixture(scope="module")
+def grid() -> SearchGrid:
+    return SearchGrid((50.0, 50.0, 350.0, 350.0), 6)
+
+
+def drive_poses(town: MapRaster, grid: SearchGrid, n: int, seed: int, inset: float = 25.0) -> list[Pose2D]:
+    """Random poses on drivable area at least ``inset`` m inside the window, random headings.
+
+    (The paper's protocol keeps the truth >= 50 m from the window edge; closer than the
+    query radius, half the query sees map outside the window, see the edge test.)
+    """
+    rng = np.random.default_rng(seed)
+    x0, y0, x1, y1 = grid.window
+    out = []
+    while len(out) < n:
+        xy = rng.uniform([x0 + inset, y0 + inset], [x1 - inset, y1 - inset])
+        r, c = town.frame.rowcol(xy)
+        if town.layer("drivable_area")[r, c]:
+            out.append(Pose2D(xy[0], xy[1], rng.uniform(-math.pi, math.pi)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def indexes(town, grid):
+    window = town.crop(grid.window)
+    out = {}
+    for name, cls in RETRIEVERS.items():
+        r = cls(cls.Config())
+        out[name] = (r, r.prepare(window, grid))
+    return out
+
+
+@pytest.mark.parametrize("name", list(RETRIEVERS))
+def test_query_cropped_from_map_is_retrieved_in_its_cell(name, town, grid, indexes):
+    r, index = indexes[name]
+    poses = drive_poses(town, grid, 8, seed=11)
+    hits, pose_ok = 0, 0
+    for pose in poses:
+        q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
+        res = r.retrieve(q, index)
+        assert res.ok, res.reason
+        assert res.cell_scores.shape == (6, 6)
+        best = res.best
+        assert best.score == pytest.approx(float(res.cell_scores[best.cell]))
+        assert [c.score for c in res.candidates] == sorted((c.score for c in res.candidates), reverse=True)
+        hits += best.cell == grid.cell_of(pose.xy)
+        near_heading = min(abs(math.remainder(h - pose.yaw, 2 * math.pi)) for h, _ in best.headings)
+        pose_ok += best.pose.distance(pose) <= 3.0 and near_heading <= math.radians(5)
+    need = 8 if name != "descriptors" else 6
+    assert hits >= need, f"{name}: {hits}/8 queries in the right cell"
+    if name != "descriptors":
+        assert pose_ok >= 7, f"{name}: {pose_ok}/8 pose hypotheses within 3 m / 5 deg"
+
+
+@pytest.mark.parametrize("name", list(RETRIEVERS))
+def test_all_unknown_query_declines(name, indexes):
+    r, index = indexes[name]
+    frame = EgoFrame.square(100.0, 0.5)
+    q = BEVRaster(np.zeros((len(CLASSES),) + frame.shape, np.float32), CLASSES, frame,
+                  np.zeros(frame.shape, bool))
+    res = r.retrieve(q, index)
+    assert not res.ok and res.candidates == () and "valid" in res.reason
+    # observed but featureless (e.g. sensors saw only unmapped ground): no confident answer
+    q2 = BEVRaster(q.layers, CLASSES, frame, np.ones(frame.shape, bool))
+    res2 = r.retrieve(q2, index)
+    assert (not res2.ok) or res2.margin < 0.05
+
+
+@pytest.mark.parametrize("name", ["pyramid", "correlation"])
+def test_unknown_pixels_do_not_count_as_no_road(name, town, grid, indexes):
+    r, index = indexes[name]
+    pose = drive_poses(town, grid, 1, seed=5)[0]
+    q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
+    # the sensors saw only the half-disc ahead (a front camera); the rest is unknown
+    ego = q.frame.pixel_centers_ego()
+    seen = (np.abs(np.arctan2(ego[..., 1], ego[..., 0])) < math.radians(90)) & (np.hypot(ego[..., 0], ego[..., 1]) < 45)
+    masked = BEVRaster(q.layers * seen, CLASSES, q.frame, seen)
+    res = r.retrieve(masked, index)
+    assert res.ok and res.best.cell == grid.cell_of(pose.xy)
+    assert res.best.pose.distance(pose) < 5.0
+    # the same pixels declared observed-empty instead of unknown must fit the truth worse
+    blind = BEVRaster(masked.layers, CLASSES, q.frame, np.ones(q.shape, bool))
+    assert r.retrieve(blind, index).best.score < res.best.score
+
+
+@pytest.mark.parametrize("name", ["pyramid", "correlation"])
+def test_query_at_the_window_edge_uses_map_beyond_the_window(name, town, grid):
+    cls = RETRIEVERS[name]
+    r = cls(cls.Config())
+    x0, y0, x1, y1 = grid.window
+    pose = Pose2D(344.65, 96.76, 2.5)  # 5 m from the east edge, on a road of the toy town
+    assert town.layer("drivable_area")[tuple(town.frame.rowcol(pose.xy))]
+    q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
+    # the map crop may extend past the search window: positions stay inside the window,
+    # the correlation sees the map around them
+    index = r.prepare(town.crop((x0 - 50, y0 - 50, x1 + 50, y1 + 50)), grid)
+    res = r.retrieve(q, index)
+    assert res.best.cell == grid.cell_of(pose.xy) and res.best.pose.distance(pose) < 3.0
+
+
+@pytest.mark.parametrize("name,index_cls", [("pyramid", PyramidIndex), ("correlation", CorrelationIndex)])
+def test_index_save_load_round_trip(name, index_cls, town, grid, indexes, tmp_path):
+    r, index = indexes[name]
+    path = tmp_path / f"{name}.npz"
+    index.save(path)
+    loaded = index_cls.load(path)
+    again = pickle.loads(pickle.dumps(index))
+    q = render_query(town, drive_poses(town, grid, 1, seed=2)[0], EgoFrame.square(100.0, 0.5))
+    a, b, c = r.retrieve(q, index), r.retrieve(q, loaded), r.retrieve(q, again)
+    for other in (b, c):
+        assert [x.cell for x in a.candidates] == [x.cell for x in other.candidates]
+        assert [x.pose for x in a.candidates] == [x.pose for x in other.candidates]
+        np.testing.assert_array_equal(a.cell_scores, other.cell_scores)
+
+
+def test_descriptor_index_round_trip(town, grid, indexes, tmp_path):
+    r, index = indexes["descriptors"]
+    index.save(tmp_path / "d.npz")
+    loaded = type(index).load(tmp_path / "d.npz")
+    q = render_query(town, drive_poses(town, grid, 1, seed=4)[0], EgoFrame.square(100.0, 0.5))
+    a, b = r.retrieve(q, index), r.retrieve(q, loaded)
+    assert [x.cell for x in a.candidates] == [x.cell for x in b.candidates]
+    np.testing.assert_array_equal(a.cell_scores, b.cell_scores)
+
+
+def test_index_of_another_method_is_refused(indexes, tmp_path):
+    _, index = indexes["pyramid"]
+    index.save(tmp_path / "p.npz")
+    with pytest.raises(InputError, match="pyramid"):
+        CorrelationIndex.load(tmp_path / "p.npz")
+    with pytest.raises(InputError, match="not found"):
+        PyramidIndex.load(tmp_path / "missing.npz")
+
+
+@pytest.mark.parametrize("name", list(RETRIEVERS))
+def test_unknown_config_keys_raise(name):
+    cls = RETRIEVERS[name]
+    with pytest.raises(ConfigError, match="unknown key 'radius'"):
+        from_mapping(cls.Config, {"radius": 3.0})
+    with pytest.raises(ConfigError, match="unknown class 'road'"):
+        cls(from_mapping(cls.Config, {"channels": {"road": 1.0}}))
+
+
+def test_registered_by_name():
+    from bevclassic.registry import _registry
+    import bevclassic.retrieval  # noqa: F401
+
+    for name, cls in RETRIEVERS.items():
+        assert _registry["retriever"][name].cls is cls
