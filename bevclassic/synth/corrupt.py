@@ -51,7 +51,9 @@ occlusion_blobs (mean)    0         2, r 2-5 m        4, r 3-8 m
 ego footprint invalid     no        yes               yes
 ========================= ========= ================= ==================
 
-Levels are frozen :class:`CorruptionLevel` dataclasses; make your own with
+Pixel parameters (``jitter_px``, ``jitter_scale_px``, ``morph_px``,
+``small_area_px``, ``smear_px``) are defined at 0.5 m/px and scaled to the query's
+resolution. Levels are frozen :class:`CorruptionLevel` dataclasses; make your own with
 ``dataclasses.replace(LEVELS["noisy"], marking_drop=0.5)``. :func:`for_context`
 derives the level used at night (markings seen 25 % less far, 10 % more dropped) and
 in rain (50 % more spurious blobs, 20 % more jitter, 10 % less range); ``clean`` is
@@ -193,6 +195,10 @@ def corrupt(query: BEVRaster, level, rng: np.random.Generator) -> BEVRaster:
     valid0 = query.valid.copy()
     if lv.is_clean:
         return BEVRaster(layers.astype(np.float32) * valid0[None], query.classes, query.frame, valid0)
+    k_px = 0.5 / res  # pixel parameters are defined at 0.5 m/px
+    lv = replace(lv, jitter_px=lv.jitter_px * k_px, jitter_scale_px=lv.jitter_scale_px * k_px,
+                 morph_px=int(round(lv.morph_px * k_px)), small_area_px=int(round(lv.small_area_px * k_px ** 2)),
+                 smear_px=int(round(lv.smear_px * k_px)))
     idx = {c: i for i, c in enumerate(query.classes)}
     ego = query.frame.pixel_centers_ego()  # (H, W, 2) x forward, y left
     dist = np.hypot(ego[..., 0], ego[..., 1])

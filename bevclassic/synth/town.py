@@ -463,8 +463,8 @@ def _build_edges(rng, nodes, edges, size_m, style, grid_axes=None):
         art_edges = {}
         for path in arterial_paths:
             width = float(rng.choice([10.5, 12.0, 14.0]))
-            lanes = 4 if width >= 12 else 3 if width >= 10 else 2
-            lanes = 4 if width == 14.0 else (2 if width == 10.5 else 4)
+            # 10.5 m: two wide lanes with kerbside strips; 12-14 m: four lanes of 3-3.5 m
+            lanes = 2 if width < 12 else 4
             for i, (a, b) in enumerate(zip(path, path[1:])):
                 prev = nodes[path[i - 1]] if i > 0 else nodes[a] - (nodes[b] - nodes[a])
                 nxt = nodes[path[i + 2]] if i + 2 < len(path) else nodes[b] + (nodes[b] - nodes[a])
@@ -930,6 +930,7 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
     cand = np.argwhere(free_dist > 9.0)
     if len(cand):
         _, _, _, tree = _centre_tree(roads)
+        tangents = _centre_tangents(roads)
         pick = cand[rng.choice(len(cand), size=min(len(cand), int(3 * (size_m / 100.0) ** 2)), replace=False)]
         for rr, cc in pick:
             xy = frame.pixel_center(rr, cc)
@@ -938,7 +939,7 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
                 continue
             room = float(free_dist[rr, cc])
             _, j = tree.query(xy)
-            t = _centre_tangents(roads)[j]
+            t = tangents[j]
             length = float(rng.uniform(12, min(60.0, 2 * room)))
             depth = float(rng.uniform(12, min(40.0, 2 * room)))
             poly = _rect(xy, t, length, depth)
