@@ -1,8 +1,14 @@
-"""Real maps against real data: alignment of lidar ground points, class coverage, speed.
+"""Real maps against real data: alignment of lidar ground points, class coverage, speed;
+and (``--localize``) the localizer's presets on ``from-map`` datasets of every real map.
 
 Writes ``eval/results/realmaps.md``. Reproduce with::
 
     .venv/bin/python eval/bench_realmaps.py [--data ../shared/data]
+
+``--localize`` writes ``eval/results/realmaps_localization.md`` instead (long: about
+2,000 queries per preset; work folders under ``runs/realmaps``, resumable)::
+
+    .venv/bin/python eval/bench_realmaps.py --localize [--presets fast accurate] [--samples 200]
 
 Checks (the real data is read from BEVCLASSIC_DATA or ../shared/data, never copied):
 
@@ -70,9 +76,18 @@ def alignment_profile(xy: np.ndarray, T: np.ndarray, vmap, *, res: float = 0.25)
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA", str(REPO.parent / "shared" / "data")))
-    ap.add_argument("--out", default=str(REPO / "eval" / "results" / "realmaps.md"))
+    ap.add_argument("--out", default=None, help="results file (default eval/results/realmaps[_localization].md)")
+    ap.add_argument("--localize", action="store_true", help="run the presets on from-map datasets")
+    ap.add_argument("--presets", nargs="+", default=["fast", "accurate"])
+    ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--levels", nargs="+", default=["clean", "noisy"])
+    ap.add_argument("--maps", nargs="+", default=None, help="subset of map names (default: all)")
+    ap.add_argument("--work", default=str(REPO / "runs" / "realmaps"))
     args = ap.parse_args(argv)
     data = Path(args.data)
+    if args.localize:
+        return localize(args, data)
+    args.out = args.out or str(REPO / "eval" / "results" / "realmaps.md")
     lines = ["# Real maps against real data", "",
              "Command: `.venv/bin/python eval/bench_realmaps.py` "
              "(data from `BEVCLASSIC_DATA` or `../shared/data`; nothing is copied into the repo).", ""]
@@ -143,6 +158,116 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {r.frame.shape[1]} x {r.frame.shape[0]} | {time.process_time() - t0:.2f} |")
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+    return 0
+
+
+# --- localization on from-map datasets ---------------------------------------------------
+#: name -> (path inside the data folder, format); "synthetic" is a bevclassic.synth town
+MAPS = {
+    "av2-pit": (f"{AV2}/{AV2_MAP}", "av2"),
+    "nuscenes-onenorth": (f"{NUS}/maps/onenorth_drivable_area.json", "geojson"),
+    "nuscenes-hollandvillage": (f"{NUS}/maps/holland_village_drivable_area.json", "geojson"),
+    "lanelet2-karlsruhe": (L2, "lanelet2"),
+    "synthetic-town": (None, "synth"),
+}
+PAPER = ("paper, nuScenes val, learned BEV", "46.7", "86.4", "38.5-39.8", "52-54", "-", "-", "-")
+PAPER_GT = ("paper, nuScenes val, ground-truth BEV", "50.9", "89.9", "-", "-", "-", "-", "-")
+
+
+def _characterize(ds_dir: Path) -> dict:
+    """Mean per-window class coverage and the share of windows with a single class."""
+    from bevclassic.dataset import Dataset
+
+    ds = Dataset(ds_dir)
+    cover, single = [], 0
+    for s in ds.samples[:40]:
+        crop, _ = ds.load_window(s)
+        frac = crop.layers.reshape(len(crop.classes), -1).mean(1)
+        cover.append(frac)
+        single += int((frac > 0).sum() <= 1)
+    c = np.mean(cover, 0)
+    return {"drivable": float(c[0]), "classes": int((c > 0).sum()), "single_class_windows": single / len(cover)}
+
+
+def _build(name: str, level: str, data: Path, work: Path, samples: int) -> Path:
+    from bevclassic.builders import build_from_map
+    from bevclassic.dataset import Dataset
+    from bevclassic.synth import write_dataset
+
+    out = work / "data" / f"{name}_{level}_n{samples}"
+    if (out / "samples.jsonl").is_file():
+        try:
+            if len(Dataset(out)) == samples:
+                return out
+        except Exception:  # noqa: BLE001 - half-written: rebuild
+            pass
+    rel, fmt = MAPS[name]
+    if fmt == "synth":
+        write_dataset(out, seed=0, samples=samples, level=level, overwrite=True)
+    else:
+        build_from_map(read_vector_map(data / rel, fmt), out, samples=samples, level=level, seed=0,
+                       name=name, overwrite=True)
+    return out
+
+
+def localize(args, data: Path) -> int:
+    from bevclassic.evaluate import evaluate
+    from bevclassic.presets import resolve
+
+    work = Path(args.work)
+    names = args.maps or list(MAPS)
+    rows, notes, chars = [], [], {}
+    cpu0 = time.process_time()
+    for preset in args.presets:
+        try:
+            label, cfg = resolve(preset)
+            from bevclassic.localizer import Localizer
+            Localizer(__import__("bevclassic.localizer", fromlist=["LocalizerConfig"]).LocalizerConfig
+                      .from_mapping(cfg).to_mapping())
+        except Exception as e:  # noqa: BLE001 - a preset whose stages have not landed
+            notes.append(f"preset `{preset}` not run: {e}")
+            continue
+        for name in names:
+            for level in args.levels:
+                ds = _build(name, level, data, work, args.samples)
+                if name not in chars:
+                    chars[name] = _characterize(ds)
+                run = evaluate(ds, work / "runs" / f"{name}_{level}_{preset}", cfg, label=label, plots=False)
+                o = run.metrics["splits"]["overall"]
+                t = run.metrics.get("timing") or {}
+                pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+                rows.append((f"{name}", level, preset, str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
+                             *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
+                             "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
+                print(" | ".join(rows[-1]), flush=True)
+    cmd = ".venv/bin/python eval/bench_realmaps.py --localize --presets " + " ".join(args.presets) + \
+        f" --samples {args.samples} --levels " + " ".join(args.levels)
+    lines = ["# Localization on real maps (from-map datasets) beside synthetic towns and the paper", "",
+             f"Command: `{cmd}` (datasets and runs under `runs/realmaps`, resumable). Each dataset: "
+             f"{args.samples} samples by the paper's protocol (pose on the drivable area heading along the road, "
+             "500 m window, truth within +-200 m of its centre, 10 x 10 cells), ground-truth queries "
+             "(100 m x 100 m, 0.5 m/px) corrupted at the level; seed 0. CPU ms per query with "
+             "time.process_time() on one core of a shared 2-core machine.", "",
+             "| map | level | preset | queries | top-1x1 % | top-3x3 % | R@1 m % | R@2 m % | R@5 m % | R@10 m % "
+             "| CPU ms/query |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines += ["| " + " | ".join((PAPER[0], "-", "-", "-") + PAPER[1:]) + " |",
+              "| " + " | ".join((PAPER_GT[0], "-", "-", "-") + PAPER_GT[1:]) + " |", ""]
+    if notes:
+        lines += ["Notes: " + "; ".join(notes), ""]
+    lines += ["## What the windows of each map look like", "",
+              "| map | mean drivable share of a window | classes present | windows with one class |",
+              "|---|---|---|---|"]
+    for name, c in chars.items():
+        lines.append(f"| {name} | {100 * c['drivable']:.1f} % | {c['classes']} | "
+                     f"{100 * c['single_class_windows']:.0f} % |")
+    lines += ["", f"Total bench CPU: {time.process_time() - cpu0:.0f} s.", ""]
+    out = Path(args.out or REPO / "eval" / "results" / "realmaps_localization.md")
+    extra = REPO / "eval" / "results" / "realmaps_localization_notes.md"
+    if extra.is_file():
+        lines += [extra.read_text()]
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
     return 0
 
 
