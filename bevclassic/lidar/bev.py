@@ -24,7 +24,7 @@ import numpy as np
 
 from ..geometry import EgoFrame
 from ..raster import CLASSES, BEVRaster
-from .ground import GroundConfig, GroundModel, cell_percentile, estimate_ground
+from .ground import GroundConfig, GroundModel, cell_percentile, estimate_ground, smoothed
 from .io import PointCloud
 from .markings import MarkingConfig, Markings, detect_markings, normalize_intensity
 
@@ -45,6 +45,20 @@ class LidarBEVConfig:
     min_range_m: float = 2.5
     #: |height above ground| of a ground return, metres
     ground_tol_m: float = 0.12
+    #: |height above the road-level surface| of a road return, metres
+    road_tol_m: float = 0.06
+    #: half-width of the vehicle's lane whose returns give the starting road level, metres
+    lane_half_width_m: float = 1.0
+    #: smoothing of the ground surface that the road level is measured against, metres
+    level_smooth_m: float = 8.0
+    #: how fast the running surface level follows accepted returns (0..1)
+    level_rate: float = 0.15
+    #: a level change along a ray larger than this (plus drift) is a curb: road <-> raised, metres
+    curb_step_m: float = 0.08
+    #: the road level may drift this much per metre of gap between accepted ground bins
+    level_drift_per_m: float = 0.004
+    #: ... but never more than this in total, metres
+    level_drift_max_m: float = 0.04
     #: a return this high above the ground is an obstacle ...
     obstacle_min_m: float = 0.3
     #: ... unless it is above this (overhanging trees, signs: rays pass under them)
@@ -54,11 +68,18 @@ class LidarBEVConfig:
     #: a height step in this range inside a cell or between neighbour cells is a curb, metres
     curb_min_m: float = 0.07
     curb_max_m: float = 0.4
+    #: curb detections of neighbouring rings closer than this are joined into a curb line, metres
+    curb_link_m: float = 6.0
     #: walkway is searched this far behind a curb, metres
     walkway_max_width_m: float = 6.0
     #: walkway ground lies this much above the road level behind the curb, metres
     walkway_min_rise_m: float = 0.04
     walkway_max_rise_m: float = 0.45
+    #: where the surface changes in a gap between rings, it changes at most this far from a return
+    max_fill_m: float = 3.0
+    #: two returns on the same surface farther apart than this (along a ray) do not vouch
+    #: for the cells between them, metres
+    max_gap_m: float = 12.0
     #: azimuth median window (bins) that bridges rays cut short by a single spurious barrier
     azimuth_median: int = 5
     #: radius (pixels) of the closing that fills small gaps of the road and validity masks
@@ -188,16 +209,231 @@ def _curb_cells(frame: EgoFrame, xyz: np.ndarray, hgt: np.ndarray, cfg: LidarBEV
     return inner | step
 
 
-def polar_labels(xyz: np.ndarray, hgt: np.ndarray, is_curb_point: np.ndarray, origin_xy, *,
-                 cfg: LidarBEVConfig) -> dict[str, np.ndarray]:
+def ring_curb_points(cloud: PointCloud, hgt: np.ndarray, cfg: LidarBEVConfig,
+                     origin_xy=(0.0, 0.0)) -> np.ndarray:
+    """Curb returns found along each laser ring: a height step of a curb's size between
+    neighbouring returns of the same ring.
+
+    A ring crossing a curb jumps radially (the raised surface is hit earlier), so the
+    two sides often land in cells metres apart; along the ring they are neighbours.
+    Each side is the mean of ``k`` consecutive returns that must be flat themselves.
+
+    Returns
+    -------
+    upper : (N,) bool, True on the upper side of each step
+    rises_ccw : (N,) bool, the ground rises counter-clockwise (towards larger azimuth)
+        at that step: the sign that tells a left curb from a right one
+    ring_key : (N,) int64, sweep * 100000 + ring of every point
+    """
+    n = len(cloud)
+    out = np.zeros(n, bool)
+    sign = np.zeros(n, bool)
+    xyz = cloud.xyz
+    dx = xyz[:, 0] - origin_xy[0]
+    dy = xyz[:, 1] - origin_xy[1]
+    az = np.arctan2(dy, dx)
+    if cloud.ring is not None:
+        ring = cloud.ring.astype(np.int64)
+    else:
+        # no laser index: rings are bands of the elevation angle seen from the sensor
+        elev = np.degrees(np.arctan2(xyz[:, 2] - np.median(xyz[:, 2]) - 1.5, np.hypot(dx, dy)))
+        ring = np.floor((elev - elev.min()) / 0.4).astype(np.int64)
+    sweep = cloud.sweep.astype(np.int64) if cloud.sweep is not None else np.zeros(n, np.int64)
+    ring_key = sweep * 100000 + ring
+    low = (hgt > -0.3) & (hgt < cfg.curb_max_m + 0.15)
+    idx = np.flatnonzero(low)
+    if len(idx) < 10:
+        return out, sign, ring_key
+    order = idx[np.lexsort((az[idx], ring[idx], sweep[idx]))]
+    h = hgt[order].astype(np.float64)
+    key = sweep[order] * 100000 + ring[order]
+    a = az[order]
+    k = 2
+    m = len(order)
+    if m < 2 * k + 2:
+        return out, sign, ring_key
+    # left group: i-k+1..i, right group: i+1..i+k, all in the same ring and close in azimuth
+    cs = np.concatenate([[0.0], np.cumsum(h)])
+    i = np.arange(k - 1, m - k)
+    left = (cs[i + 1] - cs[i + 1 - k]) / k
+    right = (cs[i + 1 + k] - cs[i + 1]) / k
+    same = key[i + 1 - k] == key[i + k]
+    gap = np.abs(np.angle(np.exp(1j * (a[i + k] - a[i + 1 - k]))))
+    same &= gap < np.radians(3.0)
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    win = sliding_window_view(h, k)  # win[j] = h[j:j+k]
+    spread_l = np.ptp(win[i + 1 - k], axis=1)
+    spread_r = np.ptp(win[i + 1], axis=1)
+    flat = (spread_l < 0.05) & (spread_r < 0.05)
+    d = right - left
+    step = same & flat & (np.abs(d) >= cfg.curb_min_m) & (np.abs(d) <= cfg.curb_max_m)
+    up_right = step & (d > 0)
+    up_left = step & (d < 0)
+    out[order[i[up_right] + 1]] = True
+    sign[order[i[up_right] + 1]] = True
+    out[order[i[up_left]]] = True
+    return out, sign, ring_key
+
+
+def link_curbs(frame: EgoFrame, xy: np.ndarray, rises_ccw: np.ndarray, ring_key: np.ndarray, *,
+               max_link_m: float, thickness: int = 2) -> np.ndarray:
+    """Join curb detections of neighbouring rings into curb lines on the BEV canvas.
+
+    One ring gives one detection per curb crossing, so rays between rings would slip
+    through a curb made of dots. Each detection is linked to its nearest detections on
+    *other* rings that rise the same way (a left curb never links to a right curb
+    across the road) and lie within ``max_link_m``.
+
+    Returns (H, W) bool.
+    """
+    import cv2
+    from scipy.spatial import cKDTree
+
+    H, W = frame.shape
+    out = np.zeros((H, W), np.uint8)
+    uv = frame.to_pixel(xy) - 0.5  # OpenCV pixel centres
+    for side in (False, True):
+        sel = np.flatnonzero(rises_ccw == side)
+        if len(sel) < 2:
+            continue
+        tree = cKDTree(xy[sel])
+        dist, nb = tree.query(xy[sel], k=min(6, len(sel)), distance_upper_bound=max_link_m)
+        for col in range(1, dist.shape[1]):
+            ok = np.isfinite(dist[:, col])
+            a = np.flatnonzero(ok)
+            b = nb[ok, col]
+            other_ring = ring_key[sel[a]] != ring_key[sel[b]]
+            a, b = a[other_ring], b[other_ring]
+            # at most the two nearest other-ring links per detection
+            for ia, ib in zip(a, b):
+                p = uv[sel[ia]]
+                q = uv[sel[ib]]
+                cv2.line(out, (int(round(p[0])), int(round(p[1]))), (int(round(q[0])), int(round(q[1]))),
+                         1, thickness)
+    return out.astype(bool)
+
+
+_NONE, _ROAD, _RAISED = 0, 1, 2
+
+
+def _march(level: np.ndarray, has_ground: np.ndarray, obst: np.ndarray, curb: np.ndarray, init: float,
+           cfg: "LidarBEVConfig") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """March outwards along every azimuth, tracking the ground level between sparse rings.
+
+    Each ray starts on the road at the level of the vehicle's lane. At every polar bin
+    with ground returns the bin's level is compared with the running level of the
+    current surface (the tolerance grows with the gap since the last return, up to a
+    cap): a rise of a curb's height leaves the road for raised ground (walkway within
+    ``walkway_max_width_m`` of the curb), a drop of a curb's height comes back down to
+    road. Between two returns on the same surface every bin is that surface (the fill
+    between rings), up to ``max_gap_m``. Where the surface changes inside a gap, the boundary is the curb line
+    crossing the gap when one was seen; otherwise each side is extended by at most
+    ``max_fill_m`` and the middle stays unknown. An obstacle ends the ray: the ground
+    under and behind it is unknown.
+    Curb detections alone never change the surface: a false curb on flat road is harmless.
+
+    Returns
+    -------
+    road, walkway, known : (n_azimuth, n_range) bool
+    """
+    na, nr = level.shape
+    step = cfg.range_step_m
+    road = np.zeros((na, nr), bool)
+    walk = np.zeros((na, nr), bool)
+    known = np.zeros((na, nr), bool)
+    events = has_ground | obst | curb
+    max_fill = max(1, int(round(cfg.max_fill_m / step)))
+    walk_bins = int(round(cfg.walkway_max_width_m / step))
+    max_gap = max(1, int(round(cfg.max_gap_m / step)))
+    tol0, drift, max_rise = cfg.road_tol_m, cfg.level_drift_per_m, cfg.walkway_max_rise_m
+    drift_max = cfg.level_drift_max_m
+    step0 = cfg.curb_step_m
+    # the surface level follows slowly, so a curb sampled as a ramp of small steps (near
+    # range, a return every half metre) still adds up to a step
+    rate = cfg.level_rate
+    for a in range(na):
+        bins = np.flatnonzero(events[a]).tolist()
+        if not bins:
+            continue
+        lv_row = level[a]
+        g_row, o_row, c_row = has_ground[a], obst[a], curb[a]
+        rrow, wrow, krow = road[a], walk[a], known[a]
+        state, lvl, last, curb_at, raised_from = _ROAD, init, -1, -1, 0
+
+        def fill(lo, hi, st):
+            if hi < lo:
+                return
+            krow[lo:hi + 1] = True
+            if st == _ROAD:
+                rrow[lo:hi + 1] = True
+            elif st == _RAISED:
+                top = min(hi, raised_from + walk_bins)
+                if top >= lo:
+                    wrow[lo:top + 1] = True
+
+        for i in bins:
+            if o_row[i]:
+                # the surface runs on to the obstacle's foot when the gap is short; what is
+                # under and behind the obstacle is unknown (the ray ends here)
+                fill(last + 1, min(i - 1, last + max_fill), state)
+                break
+            if not g_row[i]:
+                if c_row[i]:
+                    curb_at = i
+                continue
+            lv = float(lv_row[i])
+            # a step smaller than a curb's continues the current surface (and updates its level)
+            thr = step0 + min(drift * (i - last) * step, drift_max)
+            if curb_at > last:
+                # a curb return between the two bins: half a curb's step is enough
+                thr *= 0.5
+            d = lv - lvl
+            if d > max_rise or d < -max_rise:
+                new = _NONE
+            elif state == _ROAD:
+                new = _RAISED if d > thr else (_ROAD if d >= -thr else _NONE)
+            else:  # raised or unlabelled ground: a drop of a curb's height comes down to road
+                new = _ROAD if d < -thr else state
+            if new == state and (i - last) <= max_gap:
+                fill(last + 1, i, state)
+                lvl = (1 - rate) * lvl + rate * lv
+            elif new == state:
+                # too long a gap to vouch for: extend both ends, leave the middle unknown
+                fill(last + 1, last + max_fill, state)
+                fill(i - max_fill, i, state)
+                lvl = (1 - rate) * lvl + rate * lv
+            else:
+                if curb_at > last:
+                    b_old, b_new = curb_at, curb_at + 1
+                else:
+                    half = min((i - last) // 2, max_fill)
+                    b_old, b_new = last + half, i - half
+                fill(last + 1, b_old, state)
+                if new == _RAISED:
+                    raised_from = b_new
+                state, lvl = new, lv
+                fill(b_new, i, state)
+            last, curb_at = i, -1
+    return road, walk, known
+
+
+def polar_labels(
+
+xyz: np.ndarray, hgt: np.ndarray, hroad: np.ndarray, is_curb_point: np.ndarray,
+                 origin_xy, *, cfg: LidarBEVConfig, curb_cells: np.ndarray | None = None,
+                 frame: EgoFrame | None = None) -> dict[str, np.ndarray]:
     """Road, walkway and validity along every azimuth from one sensor origin.
 
     Parameters
     ----------
     xyz : (N, 3) ego-frame points of one sweep
-    hgt : (N,) height above the ground surface
-    is_curb_point : (N,) bool, the point lies in a curb cell
+    hgt : (N,) height above the ground surface (obstacles)
+    hroad : (N,) height above the road-level surface (road vs raised ground)
+    is_curb_point : (N,) bool, a curb return
     origin_xy : (2,) sensor position in the ego frame
+    curb_cells, frame : optional (H, W) bool curb raster on ``frame``; polar bins whose
+        centre falls on a curb cell are barriers too (curb lines between rings)
 
     Returns
     -------
@@ -209,69 +445,59 @@ def polar_labels(xyz: np.ndarray, hgt: np.ndarray, is_curb_point: np.ndarray, or
     dy = xyz[:, 1] - origin_xy[1]
     r = np.hypot(dx, dy)
     keep = (r >= cfg.min_range_m) & (r < cfg.max_range_m)
+    keep_full = keep
     a_bin = (np.floor((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * na).astype(int)) % na
     r_bin = np.floor(r / cfg.range_step_m).astype(int)
-    a_bin, r_bin, h = a_bin[keep], r_bin[keep], hgt[keep]
+    a_bin, r_bin, h, hr = a_bin[keep], r_bin[keep], hgt[keep], hroad[keep]
     curb_pt = is_curb_point[keep]
     flat = a_bin * nr + r_bin
     n = na * nr
-    is_ground = np.abs(h) < cfg.ground_tol_m
     is_obst = (h > cfg.obstacle_min_m) & (h < cfg.obstacle_max_m)
+    is_roadlvl = (np.abs(hr) < cfg.road_tol_m) & ~is_obst
+    is_raised = (hr >= cfg.road_tol_m) & (hr < cfg.walkway_max_rise_m) & ~is_obst
     is_low = h < cfg.obstacle_max_m
-    groundc = np.bincount(flat[is_ground], minlength=n).reshape(na, nr)
-    obstc = np.bincount(flat[is_obst], minlength=n).reshape(na, nr)
-    lowc = np.bincount(flat[is_low], minlength=n).reshape(na, nr)
-    curbc = np.bincount(flat[curb_pt & ~is_obst], minlength=n).reshape(na, nr)
-    # ground-level returns (road and raised walkway) and their mean height per bin
-    flatg = (h > -0.3) & (h < cfg.walkway_max_rise_m + 0.15)
-    lvl_cnt = np.bincount(flat[flatg], minlength=n).reshape(na, nr)
-    lvl_sum = np.bincount(flat[flatg], weights=h[flatg], minlength=n).reshape(na, nr)
-    level = np.where(lvl_cnt > 0, lvl_sum / np.maximum(lvl_cnt, 1), np.nan)
+
+    def count(mask):
+        return np.bincount(flat[mask], minlength=n).reshape(na, nr)
+
+    roadc = count(is_roadlvl)
+    raisedc = count(is_raised)
+    obstc = count(is_obst)
+    lowc = count(is_low)
+    curbc = count(curb_pt & ~is_obst)
+    if curb_cells is not None:
+        ac = (np.arange(na) + 0.5) / na * 2 * np.pi - np.pi
+        rcen = (np.arange(nr) + 0.5) * cfg.range_step_m
+        bx = origin_xy[0] + np.cos(ac)[:, None] * rcen[None, :]
+        by = origin_xy[1] + np.sin(ac)[:, None] * rcen[None, :]
+        rcb = frame.rowcol(np.stack([bx, by], -1))
+        H, W = frame.shape
+        okb = (rcb[..., 0] >= 0) & (rcb[..., 0] < H) & (rcb[..., 1] >= 0) & (rcb[..., 1] < W)
+        on = np.zeros((na, nr), bool)
+        on[okb] = curb_cells[rcb[..., 0][okb], rcb[..., 1][okb]]
+        curbc = curbc + on
+    groundc = roadc + raisedc
+    # mean road-relative level of the ground-ish returns of every bin
+    gsel = (hr > -0.3) & (hr < cfg.walkway_max_rise_m) & ~is_obst
+    gcnt = count(gsel)
+    gsum = np.bincount(flat[gsel], weights=hr[gsel], minlength=n).reshape(na, nr)
+    level = np.where(gcnt > 0, gsum / np.maximum(gcnt, 1), np.nan)
 
     idx = np.arange(nr)[None, :]
     obst = obstc >= cfg.obstacle_min_points
-    barrier = obst | (curbc > 0)
-    first_barrier = np.where(barrier.any(1), barrier.argmax(1), nr)
-    before = idx < first_barrier[:, None]
-    g_before = (groundc > 0) & before
-    last_ground = np.where(g_before.any(1), nr - 1 - g_before[:, ::-1].argmax(1), -1)
-    road_len = last_ground + 1
-    if cfg.azimuth_median > 1:
-        from scipy.ndimage import median_filter
+    curb = curbc > 0
 
-        med = median_filter(road_len, size=cfg.azimuth_median, mode="wrap")
-        # a ray cut short by one spurious barrier takes its neighbours' length
-        road_len = np.maximum(road_len, np.minimum(med, np.where(obst.any(1), obst.argmax(1), nr)))
-    road = idx < road_len[:, None]
+    # the road level starts at the vehicle's own lane: returns just ahead of and behind it
+    lane = ((np.abs(dy) < cfg.lane_half_width_m) & (np.abs(dx) < cfg.min_range_m + 8.0) & keep_full
+            & (np.abs(hgt) < 0.25))
+    init = float(np.median(hroad[lane])) if lane.sum() >= 5 else 0.0
+    road, walkway, known = _march(level, gcnt > 0, obst, curb, init, cfg)
 
-    # walkway: ground a curb's height above the road level, behind a curb (not an obstacle)
-    curb_first = (curbc > 0)[np.arange(na), np.minimum(first_barrier, nr - 1)] & (first_barrier < nr)
-    window = int(round(5.0 / cfg.range_step_m))
-    road_bins = (groundc > 0) & road
-    lo = np.maximum(road_len - window, 0)
-    in_win = road_bins & (idx >= lo[:, None])
-    with np.errstate(invalid="ignore"):
-        lvl_road = np.nansum(np.where(in_win, level, 0.0), 1) / np.maximum(in_win.sum(1), 1)
-    rise = level - lvl_road[:, None]
-    after = (idx >= first_barrier[:, None]) & (idx < (first_barrier + int(cfg.walkway_max_width_m
-                                                                          / cfg.range_step_m))[:, None])
-    after_obst = np.cumsum(obst & (idx > first_barrier[:, None]), 1) > 0
-    with np.errstate(invalid="ignore"):
-        walk_pts = (curb_first[:, None] & after & ~after_obst & (lvl_cnt > 0)
-                    & (rise >= cfg.walkway_min_rise_m) & (rise <= cfg.walkway_max_rise_m))
-    last_walk = np.where(walk_pts.any(1), nr - 1 - walk_pts[:, ::-1].argmax(1), -1)
-    walkway = (idx >= first_barrier[:, None]) & (idx <= last_walk[:, None]) & ~road
-
-    # validity: observed up to the farthest low return, except the shadows behind obstacles
-    last_low = np.where((lowc > 0).any(1), nr - 1 - (lowc > 0)[:, ::-1].argmax(1), -1)
-    event = np.where(groundc > 0, 1, 0) + np.where(obst, 2, 0)
-    # forward-fill the last event along range: shadow = last event was an obstacle, no ground since
-    pos = np.where(event > 0, idx, -1)
-    pos = np.maximum.accumulate(pos, axis=1)
-    last_event = np.take_along_axis(np.c_[event, np.zeros((na, 1), int)],
-                                    np.where(pos >= 0, pos, nr), axis=1)
-    shadow = (last_event >= 2) & (event == 0)
-    valid = ((idx <= last_low[:, None]) & ~shadow) | road | walkway | (lowc > 0)
+    # validity: what the march could label (fills between returns, obstacles) and the
+    # vehicle's own footprint; long gaps where the surface changed stay unknown
+    foot = idx * cfg.range_step_m < cfg.min_range_m
+    valid = known | foot
+    road |= foot
     return {"road": road, "walkway": walkway, "valid": valid}
 
 
@@ -326,11 +552,17 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     ground = estimate_ground(xyz, config=cfg.ground, origin_xy=tuple(origins[0, :2]))
     hgt = ground.height_above(xyz)
     is_ground = np.abs(hgt) < cfg.ground_tol_m
+    # heights above a strongly smoothed ground: slopes gone, curb steps kept
+    hroad = smoothed(ground, cfg.level_smooth_m).height_above(xyz)
 
     curb = _curb_cells(frame, xyz, hgt, cfg)
     flat, inside = _cell_index(frame, xyz[:, :2])
     curb_pt = np.zeros(len(xyz), bool)
     curb_pt[inside] = curb.reshape(-1)[flat[inside]]
+    ring_curb, rises_ccw, ring_key = ring_curb_points(cloud, hgt, cfg, tuple(origins[0, :2]))
+    curb_pt |= ring_curb
+    rc = np.flatnonzero(ring_curb)
+    curb |= link_curbs(frame, xyz[rc, :2], rises_ccw[rc], ring_key[rc], max_link_m=cfg.curb_link_m)
 
     H, W = frame.shape
     road = np.zeros((H, W), bool)
@@ -340,7 +572,8 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
         m = sweep == s
         if not np.any(m):
             continue
-        pol = polar_labels(xyz[m], hgt[m], curb_pt[m], origins[s, :2], cfg=cfg)
+        pol = polar_labels(xyz[m], hgt[m], hroad[m], curb_pt[m], origins[s, :2], cfg=cfg, curb_cells=curb,
+                           frame=frame)
         cart = _to_cartesian(frame, pol, origins[s, :2], cfg)
         road |= cart["road"]
         walk |= cart["walkway"]

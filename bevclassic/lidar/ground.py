@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "cell_percentile"]
+__all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "cell_percentile"]
 
 
 @dataclass
@@ -236,3 +236,17 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
     cx, cy = np.meshgrid(centres, centres, indexing="ij")
     z0 = -(a * cx + b * cy + d) / c
     return GroundModel((height + z0).astype(np.float32), keep, float(cfg.cell_m), float(origin), plane)
+
+
+
+def smoothed(ground: GroundModel, sigma_m: float) -> GroundModel:
+    """The same surface low-passed with a Gaussian of ``sigma_m`` metres.
+
+    Heights above a strongly smoothed surface keep curb steps (a few metres wide) while
+    slopes and crests (tens of metres) are removed: the road-level reference of the
+    polar march.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    h = gaussian_filter(ground.height.astype(np.float64), sigma_m / ground.cell_m, mode="nearest")
+    return GroundModel(h.astype(np.float32), ground.support, ground.cell_m, ground.origin_m, ground.plane)
