@@ -265,3 +265,24 @@ def test_demo_map_round_trips_and_matches_the_committed_raster(tmp_path):
     assert np.array_equal(read_bitmask_png(committed, len(CLASSES)), a.layers)
     assert not a.layer("carpark_area")[frame.rowcol(np.array([170.0, 220.0]))[0],
                                        frame.rowcol(np.array([170.0, 220.0]))[1]]  # island hole
+
+
+def test_map_render_cli_writes_bitmask_sidecar_and_preview(tmp_path, capsys):
+    from bevclassic.cli import main as cli_main
+    from bevclassic.raster import read_bitmask_png
+
+    src = _nuscenes_json(tmp_path)
+    out = tmp_path / "out" / "town.png"
+    rc = cli_main(["map", "render", str(src), "--format", "nuscenes", "--window", "10", "0", "60", "50",
+                   "--res", "0.5", "--out", str(out)])
+    assert rc == 0
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["bounds"] == [10.0, 0.0, 60.0, 50.0] and side["resolution_m"] == 0.5
+    layers = read_bitmask_png(out, len(CLASSES))
+    assert layers.shape == (6, 100, 100)
+    assert layers[0, 50, 70] == 0 and layers[0, 50, 20] == 1      # the hole at x 40..60, y 20..30
+    assert (out.parent / "town_preview.png").is_file()
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    assert cli_main(["map", "info", str(bad), "--format", "nuscenes"]) == 1
+    assert "bad.json" in capsys.readouterr().err
