@@ -116,7 +116,8 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
     overwrite : bool
         Replace an existing dataset in ``out``.
     town : Town, optional
-        Use this town instead of ``make_town(seed, ...)``.
+        Use this (already generated) town instead of ``make_town(seed, size_m=town_size_m,
+        style=style)``; ``town_size_m`` and ``style`` are then ignored.
     progress : callable, optional
         Called with 1 after each sample (e.g. ``tqdm.update``).
 
@@ -148,8 +149,8 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
         map_rel = w.add_map("town", town.map)
         (out / "synth.json").write_text(json.dumps({
             "generator": "bevclassic.synth.write_dataset", "seed": seed, "samples": samples,
-            "level": asdict(lv), "frames": frames, "sensors": list(sensors), "town_size_m": town_size_m,
-            "window_m": window_m, "style": style, "query_m": query_m, "resolution": resolution,
+            "level": asdict(lv), "frames": frames, "sensors": list(sensors), "town_seed": town.seed,
+            "town_size_m": town.bounds[2] - town.bounds[0], "window_m": window_m, "style": town.style, "query_m": query_m, "resolution": resolution,
             "step_m": step_m, "night_prob": NIGHT_PROB, "rain_prob": RAIN_PROB,
             "odometry": asdict(odo)}, indent=2, default=str) + "\n")
         for i in range(samples):

@@ -23,12 +23,14 @@ A town is generated in two steps:
                   with rounded kerbs (closing, radius 4-6 m), roundabout rings,
                   carparks and their 6 m access driveways (carparks are drivable
                   surface, as in nuScenes)
-   ped_crossing   zebra crossings at ~55 % of junction arms: 0.5 m stripes
-                  (0.6 m gaps) running along the road, 3-4 m deep, spanning the road
+   ped_crossing   zebra crossings at ~55 % of junction arms and mid-block on ~35 %
+                  of streets longer than 120 m: 0.5 m stripes (0.6 m gaps) running
+                  along the road, 3-4 m deep, spanning the road
    walkway        sidewalks 2-4 m wide on both sides (none on ~15 % of minor roads)
    stop_line      0.4 m transverse bars across the incoming half of the road at
                   junction approaches (all minor approaches of a junction with an
-                  arterial, ~50 % elsewhere), behind the crossing
+                  arterial, ~50 % elsewhere), behind the crossing; both sides of a
+                  mid-block crossing
    carpark_area   rotated rectangles of 25-60 m x 20-45 m beside roads, behind the
                   sidewalk, connected by a driveway
    divider        lane dividers: solid centre lines (double on arterials), dashed
@@ -625,6 +627,58 @@ def _dashes(points, s, s0, s1, dash, gap, phase=0.0):
     return out
 
 
+def _zebra(road: Road, s0: float, s1: float) -> list[np.ndarray]:
+    """Zebra stripes (2-point polylines) across ``road`` between arclengths s0 < s1:
+    0.5 m stripes (one pixel line each) every 1.1 m, running along the road."""
+    c, t = road.point_at(0.5 * (s0 + s1))
+    nrm = np.array([-t[1], t[0]])
+    depth = s1 - s0
+    half = road.width / 2 - 0.3
+    out = []
+    off = -half + 0.25
+    while off <= half - 0.25:
+        p = c + nrm * off
+        out.append(np.array([p - t * depth / 2, p + t * depth / 2]))
+        off += 1.1
+    return out
+
+
+def _stop_bar(road: Road, s: float, approach_sign: int) -> np.ndarray:
+    """A stop line at arclength ``s`` across the half of the road used by traffic
+    moving in direction ``approach_sign`` along it (right-hand traffic); the whole
+    width on one-lane roads."""
+    c, t = road.point_at(s)
+    nrm = np.array([-t[1], t[0]])
+    approach = approach_sign * t
+    right = np.array([approach[1], -approach[0]])
+    if road.lanes <= 1:
+        return np.array([c - nrm * (road.width / 2 - 0.2), c + nrm * (road.width / 2 - 0.2)])
+    return np.array([c + right * 0.2, c + right * (road.width / 2 - 0.3)])
+
+
+def _dividers(road: Road, centre_style: str, a0: float, a1: float, rng) -> list[np.ndarray]:
+    """Centre line (solid, double solid or dashed 3 m / 6 m) and dashed lane lines."""
+    cl, out = road.points, []
+    if centre_style == "double":
+        for d in (-0.25, 0.25):
+            p = _sub(_offset(cl, d), road.s, a0, a1)
+            if p is not None:
+                out.append(p)
+    elif centre_style == "solid":
+        p = _sub(cl, road.s, a0, a1)
+        if p is not None:
+            out.append(p)
+    else:
+        out += _dashes(cl, road.s, a0, a1, 3.0, 6.0, phase=float(rng.uniform(0, 3)))
+    per_dir = max(1, road.lanes // 2)
+    lane_w = road.width / (2 * per_dir)
+    for j in range(1, per_dir):
+        for sgn in (-1, 1):
+            out += _dashes(_offset(cl, sgn * j * lane_w), road.s, a0, a1, 3.0, 6.0,
+                           phase=float(rng.uniform(0, 3)))
+    return out
+
+
 # ---------------------------------------------------------------------------------------
 # the generator
 # ---------------------------------------------------------------------------------------
@@ -785,61 +839,35 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
             crossing = (rng.random() < 0.55) and r.sidewalk > 0 and r.length > 40
             x0 = at + sign * 1.0
             if crossing:
-                a_, b_ = sorted((x0, x0 + sign * depth))
-                mid = 0.5 * (a_ + b_)
-                c, t = r.point_at(mid)
-                nrm = np.array([-t[1], t[0]])
-                half = r.width / 2 - 0.3
-                off = -half + 0.25
-                while off <= half - 0.25:
-                    p = c + nrm * off
-                    cross_polys.append(np.array([p - t * depth / 2, p + t * depth / 2]))
-                    off += 1.1
+                cross_polys += _zebra(r, *sorted((x0, x0 + sign * depth)))
                 x0 += sign * (depth + 1.0)
             wants_stop = n not in roundabouts and (
                 (has_art and r.kind != "arterial") or rng.random() < 0.5)
             if wants_stop and r.length > 30:
-                c, t = r.point_at(x0)
-                nrm = np.array([-t[1], t[0]])
-                # the incoming half is on the right of the approach direction (towards n)
-                approach = -sign * t
-                right = np.array([approach[1], -approach[0]])
-                if r.lanes <= 1:
-                    a_, b_ = c - nrm * (r.width / 2 - 0.2), c + nrm * (r.width / 2 - 0.2)
-                else:
-                    a_, b_ = c + right * 0.2, c + right * (r.width / 2 - 0.3)
-                stop_polys.append(np.array([a_, b_]))
+                stop_polys.append(_stop_bar(r, x0, -sign))
                 x0 += sign * 0.5
             if sign > 0:
                 mk0 = max(mk0, x0 + 0.5)
             else:
                 mk1 = min(mk1, x0 - 0.5)
+        # a mid-block zebra on some long streets, with stop lines on both approaches
+        spans = [(mk0, mk1)]
+        if r.sidewalk > 0 and mk1 - mk0 > 120.0 and rng.random() < 0.35:
+            depth = float(rng.uniform(3.0, 4.0))
+            m0 = float(rng.uniform(mk0 + 40.0, mk1 - 40.0 - depth))
+            cross_polys += _zebra(r, m0, m0 + depth)
+            for at, sign in ((m0 - 1.5, +1), (m0 + depth + 1.5, -1)):
+                stop_polys.append(_stop_bar(r, at, sign))
+            spans = [(mk0, m0 - 2.5), (m0 + depth + 2.5, mk1)]
         # dividers
-        if r.lanes >= 2 and mk1 - mk0 > 4.0:
-            cl = r.points
-            if e.centre_style == "double":
-                for d in (-0.25, 0.25):
-                    p = _sub(_offset(cl, d), r.s, mk0, mk1)
-                    if p is not None:
-                        div_polys.append(p)
-            elif e.centre_style == "solid":
-                p = _sub(cl, r.s, mk0, mk1)
-                if p is not None:
-                    div_polys.append(p)
-            else:
-                div_polys += _dashes(cl, r.s, mk0, mk1, 3.0, 6.0, phase=float(rng.uniform(0, 3)))
-            per_dir = max(1, r.lanes // 2)
-            lane_w = r.width / (2 * per_dir)
-            for j in range(1, per_dir):
+        for a0, a1 in spans:
+            if r.lanes >= 2 and a1 - a0 > 4.0:
+                div_polys += _dividers(r, e.centre_style, a0, a1, rng)
+            if r.kind == "arterial":  # edge lines are paint, not dividers
                 for sgn in (-1, 1):
-                    off = _offset(cl, sgn * j * lane_w)
-                    div_polys += _dashes(off, r.s, mk0, mk1, 3.0, 6.0, phase=float(rng.uniform(0, 3)))
-        if r.kind == "arterial":  # edge lines are paint, not dividers
-            for sgn in (-1, 1):
-                p = _sub(_offset(r.points, sgn * (r.width / 2 - 0.4)), r.s, mk0, mk1)
-                if p is not None:
-                    paint_extra_polys = [p]
-                    cvs.lines(paint_extra, paint_extra_polys)
+                    p = _sub(_offset(r.points, sgn * (r.width / 2 - 0.4)), r.s, a0, a1)
+                    if p is not None:
+                        cvs.lines(paint_extra, [p])
 
     cvs.lines(cross, cross_polys)
     cvs.lines(stop, stop_polys, width_m=0.5)
