@@ -17,7 +17,7 @@ import numpy as np
 from ..dataset import DatasetWriter
 from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
-from ..raster import CLASSES, BEVRaster, MapRaster, render_query
+from ..raster import BEVRaster, MapRaster, render_query
 from ..vector.model import VectorMap
 from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
 

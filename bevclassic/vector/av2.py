@@ -16,28 +16,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from shapely.geometry import LineString
 
 from ..errors import InputError
 from ._json import load_json, require_key, xy_list
+from ._lines import centerline, orient_pair
 from .model import VectorMap, make_area, make_line
 
-__all__ = ["read_av2_map", "orient_pair"]
-
-
-def orient_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Return ``b`` oriented like ``a`` (both (N, 2)), and whether it was reversed."""
-    same = np.linalg.norm(a[0] - b[0]) + np.linalg.norm(a[-1] - b[-1])
-    flip = np.linalg.norm(a[0] - b[-1]) + np.linalg.norm(a[-1] - b[0])
-    return (b[::-1], True) if flip < same else (b, False)
-
-
-def _centerline(left: np.ndarray, right: np.ndarray, n: int = 20) -> LineString:
-    def resample(p):
-        seg = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
-        t = np.linspace(0.0, seg[-1], n)
-        return np.c_[np.interp(t, seg, p[:, 0]), np.interp(t, seg, p[:, 1])]
-    return LineString((resample(left) + resample(right)) / 2)
+__all__ = ["read_av2_map"]
 
 
 def read_av2_map(path: str | Path, *, line_width_m: float = 0.15, double_width_m: float = 0.4,
@@ -98,7 +83,7 @@ def read_av2_map(path: str | Path, *, line_width_m: float = 0.15, double_width_m
                                           dash_m=dash_m if dashed else None, source=src))
             if str(rec.get("lane_type", "VEHICLE")).upper() == "VEHICLE" and min(map(len, bounds.values())) >= 2:
                 right, _ = orient_pair(bounds["left"], bounds["right"])
-                lanes.append(_centerline(bounds["left"], right))
+                lanes.append(centerline(bounds["left"], right))
 
     if "pedestrian_crossings" in d:
         for rid, rec in table("pedestrian_crossings", may_be_empty=True).items():

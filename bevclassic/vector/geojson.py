@@ -15,7 +15,7 @@ Coordinates are used as they are: they must already be metres in a local frame
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 from ..errors import InputError
 from ..raster import CLASSES

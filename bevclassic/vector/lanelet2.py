@@ -40,7 +40,7 @@ from shapely.geometry import LineString, Polygon
 from shapely.ops import linemerge, polygonize
 
 from ..errors import InputError
-from .av2 import _centerline, orient_pair
+from ._lines import centerline, orient_pair
 from .model import VectorMap, make_area, make_line
 
 __all__ = ["read_lanelet2", "LocalTangentPlane"]
@@ -163,7 +163,7 @@ def read_lanelet2(path: str | Path, *, origin: tuple[float, float] | None = None
             classes = []
             if sub in ("road", "highway"):
                 classes.append("drivable_area")
-                c = _centerline(left, right)
+                c = centerline(left, right)
                 lanes.append(c)
                 if tags.get("one_way", "yes") != "yes":
                     lanes.append(LineString(np.asarray(c.coords)[::-1]))
