@@ -1,0 +1,181 @@
+"""``bevclassic bev SAMPLE_OR_FILE --out DIR``: build and save the BEV raster of a lidar sweep.
+
+Input is either a point-cloud file (``--format`` when the name does not tell it,
+``--T`` a JSON 4x4 sensor -> ego matrix) or a dataset folder with ``--id``. Written to
+``DIR``:
+
+* ``bev.png`` (bitmask, format v1) and ``bev_valid.png`` (255 = observed);
+* ``bev_color.png`` (classes, unknown dark blue) and ``bev_panels.png`` (classes next to
+  the statistics);
+* ``stats_count.png``, ``stats_min_height.png``, ``stats_max_height.png``,
+  ``stats_intensity.png``, ``stats_ground.png`` (per-cell statistics, colour-mapped),
+  ``barriers.png`` (obstacles red, curbs magenta, paint white);
+* ``bev.json``: summary (classes, areas, timing, point counts, the resolved options).
+
+Camera sections: when ``bevclassic.camera`` defines ``bev_arguments(parser)`` and
+``bev_panels(inputs, out, *, lidar, args) -> list[Path]``, this command adds the
+former's options and calls the latter for samples with cameras (see :func:`run`).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _camera_hooks():
+    """The camera package's optional (arguments, panels) hooks, or (None, None)."""
+    import importlib
+
+    try:
+        cam = importlib.import_module("bevclassic.camera")
+    except ModuleNotFoundError:
+        return None, None
+    return getattr(cam, "bev_arguments", None), getattr(cam, "bev_panels", None)
+
+
+def add_arguments(p):
+    p.add_argument("source", help="a point-cloud file (.pcd.bin, .bin, .npy, .npz, .pcd, .ply, .feather) "
+                                  "or a dataset folder (then --id)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--format", default=None,
+                   help="lidar format of a file: nuscenes_bin, kitti_bin, npy, npz, pcd, ply, feather "
+                        "(default: from the file name)")
+    p.add_argument("--T", default=None, help="sensor -> ego 4x4 matrix as JSON (file input; default identity)")
+    p.add_argument("--id", default=None, help="sample id (dataset input)")
+    p.add_argument("--history", type=int, default=None,
+                   help="earlier sweeps of sensors.lidar_history to accumulate (default: the segmenter's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="segmenter option, e.g. --set bev.road_tol_m=0.05 (repeatable)")
+    hook, _ = _camera_hooks()
+    if hook is not None:
+        hook(p)
+
+
+def _colormap(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    import cv2
+
+    v = np.nan_to_num((values - lo) / max(hi - lo, 1e-9), nan=-1.0)
+    img = cv2.applyColorMap(np.clip(v * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    img[(v < 0) | ~np.isfinite(values)] = 0
+    return img
+
+
+def _stat_pictures(result) -> dict[str, np.ndarray]:
+    s = result.stats
+    count = s.count.astype(float)
+    count[count == 0] = np.nan
+    with np.errstate(invalid="ignore"):
+        hi_i = float(np.nanpercentile(s.mean_intensity, 99)) if np.isfinite(s.mean_intensity).any() else 1.0
+    gh = s.ground_height
+    pics = {
+        "stats_count": _colormap(np.log1p(count), 0.0, np.log1p(np.nanmax(count) if np.isfinite(count).any() else 1)),
+        "stats_min_height": _colormap(s.min_height, -0.3, 0.6),
+        "stats_max_height": _colormap(s.max_height, -0.3, 3.0),
+        "stats_intensity": _colormap(s.mean_intensity, 0.0, max(hi_i, 1e-6)),
+        "stats_ground": _colormap(gh, float(np.nanmin(gh)), float(np.nanmax(gh))),
+    }
+    bar = np.zeros(result.obstacle.shape + (3,), np.uint8)
+    bar[result.markings.paint] = (255, 255, 255)
+    bar[result.curb] = (230, 0, 230)
+    bar[result.obstacle] = (230, 40, 40)
+    pics["barriers"] = bar
+    return pics
+
+
+def _load_input(args):
+    """(SensorInput, sample id or file stem, pose or None)."""
+    from ..errors import InputError
+    from ..stages import SensorInput
+
+    src = Path(args.source)
+    if src.is_dir():
+        from ..dataset import Dataset
+
+        if not args.id:
+            raise InputError("a dataset folder needs --id SAMPLE_ID", file=src)
+        ds = Dataset(src)
+        sample = ds[args.id]
+        if not sample.sensors or "lidar" not in sample.sensors:
+            raise InputError("sample has no sensors.lidar", file=src / "samples.jsonl", line=sample.line,
+                             key="sensors.lidar")
+        return SensorInput(sample.sensors, dict(sample.context), src), sample.id, sample
+    if not src.exists():
+        raise InputError("no such file or dataset folder", file=src)
+    sensors = {"lidar": src.name}
+    if args.format:
+        sensors["lidar_format"] = args.format
+    if args.T:
+        try:
+            sensors["T_ego_lidar"] = json.loads(args.T)
+        except json.JSONDecodeError as e:
+            raise InputError(f"--T is not valid JSON: {e}", key="--T") from None
+    stem = src.name.split(".")[0]
+    return SensorInput(sensors, {}, src.parent), stem, None
+
+
+def run(args) -> int:
+    from ..config import parse_overrides, to_mapping
+    from ..raster import write_bitmask_png
+    from ..registry import create
+    from ..viz import colorize, save_rgb
+
+    out = Path(args.out)
+    inputs, name, sample = _load_input(args)
+    options = parse_overrides(args.set)
+    if args.history is not None:
+        options["max_history"] = args.history
+    seg = create("segmenter", "lidar", options)
+    t0 = time.process_time()
+    result = seg.build(inputs)
+    cpu_s = time.process_time() - t0
+    bev = result.raster
+    out.mkdir(parents=True, exist_ok=True)
+
+    # -- lidar section ------------------------------------------------------------------
+    write_bitmask_png(out / "bev.png", (bev.layers >= 0.5) & bev.valid[None])
+    import cv2
+
+    cv2.imwrite(str(out / "bev_valid.png"), bev.valid.astype(np.uint8) * 255)
+    color = colorize(bev.layers, bev.classes, bev.valid)
+    save_rgb(out / "bev_color.png", color)
+    pics = _stat_pictures(result)
+    for k, img in pics.items():
+        save_rgb(out / f"{k}.png", img)
+    row = [color, pics["stats_min_height"], pics["stats_intensity"], pics["barriers"]]
+    save_rgb(out / "bev_panels.png", np.concatenate([np.pad(p, ((2, 2), (2, 2), (0, 0))) for p in row], 1))
+    res2 = bev.resolution ** 2
+    summary = {
+        "source": str(args.source), "id": name, "points": result.n_points,
+        "cpu_s": round(cpu_s, 3), "valid_m2": float(bev.valid.sum() * res2),
+        "area_m2": {c: float(((bev.layer(c) >= 0.5) & bev.valid).sum() * res2) for c in bev.classes},
+        "marking_segments": int(len(result.markings.segments)),
+        "options": to_mapping(seg.config),
+    }
+    files = ["bev.png", "bev_valid.png", "bev_color.png", "bev_panels.png"] + [f"{k}.png" for k in pics]
+
+    # -- camera section (hook owned by bevclassic.camera) --------------------------------
+    _, panels = _camera_hooks()
+    if panels is not None and inputs.sensors.get("cameras"):
+        extra = panels(inputs, out, lidar=result, args=args)
+        files += [str(Path(p).name) for p in extra or []]
+
+    summary["files"] = files
+    (out / "bev.json").write_text(json.dumps(summary, indent=2))
+    print(f"bev       {name}: {result.n_points} points, {cpu_s * 1000:.0f} ms CPU")
+    print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
+    for c, a in summary["area_m2"].items():
+        if a > 0:
+            print(f"  {c:<14} {a:8.1f} m2")
+    print(f"wrote     {out}/ ({', '.join(files)}, bev.json)")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from . import main
+
+    sys.exit(main(["bev"] + sys.argv[1:]))

@@ -1,0 +1,111 @@
+"""The ``lidar`` segmenter: a sample's lidar sweep(s) -> BEV raster.
+
+Reads ``sensors.lidar`` (format ``sensors.lidar_format``, moved into the ego frame with
+``sensors.T_ego_lidar``) and, when present, the toolkit extension
+``sensors.lidar_history``: earlier sweeps ``[{lidar, lidar_format, T_ego_lidar,
+rel_pose}]`` (``rel_pose`` = that sweep's ego frame in the current one, as
+``history[].rel_pose``), which are accumulated into the current ego frame before the
+BEV is built (the paper's multi-frame input). The front end is
+:func:`bevclassic.lidar.lidar_bev`; its options are ``bev.*``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import EgoFrame, Pose2D
+from ..lidar.bev import LidarBEV, LidarBEVConfig, lidar_bev
+from ..lidar.io import PointCloud, read_point_cloud
+from ..raster import BEVRaster
+from ..registry import register
+from ..stages import SensorInput
+
+__all__ = ["LidarSegmenter", "load_sweeps"]
+
+
+def _matrix(value, key: str, file) -> np.ndarray:
+    try:
+        m = np.asarray(value, float)
+    except (TypeError, ValueError):
+        raise InputError(f"must be a 4x4 matrix of numbers, got {value!r}", file=file, key=key) from None
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise InputError(f"must be a finite 4x4 matrix, got shape {m.shape}", file=file, key=key)
+    return m
+
+
+def load_sweeps(sensors: dict, root=None, *, max_history: int = 8) -> list[tuple[PointCloud, Pose2D]]:
+    """The current sweep and up to ``max_history`` earlier ones, each with its relative pose.
+
+    Parameters
+    ----------
+    sensors : dict
+        A sample's ``sensors`` object (paths relative to ``root``).
+    root : path-like, optional
+        The dataset folder.
+
+    Returns
+    -------
+    list of (PointCloud in its own ego frame, Pose2D relative to the current ego frame),
+    current sweep first.
+    """
+    root = Path(root) if root is not None else Path(".")
+    if not isinstance(sensors, dict) or not isinstance(sensors.get("lidar"), str):
+        raise InputError("the 'lidar' segmenter needs sensors.lidar (a path)", key="sensors.lidar")
+
+    def one(rec: dict, key: str) -> PointCloud:
+        path = root / rec["lidar"]
+        T = _matrix(rec["T_ego_lidar"], f"{key}.T_ego_lidar", path) if "T_ego_lidar" in rec else None
+        return read_point_cloud(path, rec.get("lidar_format"), T=T)
+
+    out = [(one(sensors, "sensors"), Pose2D.identity())]
+    hist = sensors.get("lidar_history") or []
+    if not isinstance(hist, list):
+        raise InputError("must be a list of {lidar, lidar_format, T_ego_lidar, rel_pose}",
+                         key="sensors.lidar_history")
+    # the most recent sweeps matter most: history is oldest first
+    for j, rec in list(enumerate(hist))[::-1][:max_history]:
+        key = f"sensors.lidar_history[{j}]"
+        if not isinstance(rec, dict) or not isinstance(rec.get("lidar"), str):
+            raise InputError("must be an object with a 'lidar' path", key=key)
+        if "rel_pose" not in rec:
+            raise InputError("missing required key", key=f"{key}.rel_pose")
+        rel = Pose2D.from_dict(rec["rel_pose"], key=f"{key}.rel_pose")
+        out.append((one(rec, key), rel))
+    return out
+
+
+@register("segmenter", "lidar")
+class LidarSegmenter:
+    """Lidar sweep(s) -> BEV: ground surface, curbs, polar road march, intensity markings."""
+
+    @dataclass
+    class Config:
+        """Options.
+
+        bev : the front end's options (:class:`~bevclassic.lidar.bev.LidarBEVConfig`).
+        size_m, resolution : the output canvas (forward-up, ego-centred square).
+        max_history : earlier sweeps of ``sensors.lidar_history`` to accumulate (0 = none).
+        """
+
+        bev: LidarBEVConfig = field(default_factory=LidarBEVConfig)
+        size_m: float = 100.0
+        resolution: float = 0.5
+        max_history: int = 8
+
+    def __init__(self, config: "LidarSegmenter.Config"):
+        self.config = config
+        self.frame = EgoFrame.square(config.size_m, config.resolution)
+
+    def build(self, inputs: SensorInput) -> LidarBEV:
+        """The full front-end output (raster, per-cell statistics, ground, barriers)."""
+        from ..lidar.accumulate import accumulate
+
+        sweeps = load_sweeps(inputs.sensors, inputs.root, max_history=self.config.max_history)
+        cloud = accumulate(sweeps) if len(sweeps) > 1 else sweeps[0][0]
+        return lidar_bev(cloud, frame=self.frame, config=self.config.bev)
+
+    def segment(self, inputs: SensorInput) -> BEVRaster:
+        return self.build(inputs).raster
