@@ -875,7 +875,7 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
 
     # carparks beside minor roads, behind the sidewalk, with a driveway
     blocked = cv2.dilate(side_ext, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    n_cp = int(round(rng.uniform(0.8, 1.4) * (size_m / 1000.0) ** 2 * 14))
+    n_cp = max(1, int(round(rng.uniform(0.8, 1.4) * (size_m / 1000.0) ** 2 * 14)))
     minor = [i for i, r in enumerate(roads) if r.kind in ("local", "collector") and r.length > 80]
     park_cars = []
     tries = 0
