@@ -171,7 +171,9 @@ class CrossAttentionRetriever(nn.Module):
             self.proj_map = nn.Conv2d(fch, d, 1)
             n_q = self._query_token_side()
             self.pos_query = nn.Parameter(torch.randn(1, n_q * n_q, d) * 0.02)
-            self.pos_grid = nn.Parameter(torch.randn(1, n * n, d) * 0.02)
+            # as strong as the content at the start: the values then say *which* cell
+            # was attended, which is what the linear head turns into logits
+            self.pos_grid = nn.Parameter(torch.randn(1, n * n, d))
             self.norm_q = nn.LayerNorm(d)
             self.norm_g = nn.LayerNorm(d)
             self.attn = nn.MultiheadAttention(d, cfg.heads, batch_first=True)

@@ -47,6 +47,7 @@ class TrainConfig:
     max_offset_m : the truth's offset from the window centre, per axis (paper: 200 m)
     augment : random query heading and world rotation / mirror
     seed : data order and augmentation seed
+    device : torch device to train on ("cpu", "cuda", ...)
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -60,6 +61,7 @@ class TrainConfig:
     max_offset_m: float = 200.0
     augment: bool = True
     seed: int = 0
+    device: str = "cpu"
 
 
 @dataclass
@@ -171,21 +173,21 @@ def _batches(examples: list, size: int) -> Iterable[list]:
         yield examples[i:i + size]
 
 
-def _batch_loss(model, batch: list[Example], *, lambda_ce: float, sigma_d: float):
+def _batch_loss(model, batch: list[Example], *, lambda_ce: float, sigma_d: float, device: str = "cpu"):
     """Mean loss over a batch; examples of different map shapes are stacked separately."""
     groups: dict[tuple, list[Example]] = {}
     for ex in batch:
         groups.setdefault(ex.map.shape, []).append(ex)
     total, logits_all = 0.0, []
     for exs in groups.values():
-        q = torch.from_numpy(np.stack([e.query for e in exs]))
-        m = torch.from_numpy(np.stack([e.map for e in exs]))
+        q = torch.from_numpy(np.stack([e.query for e in exs])).to(device)
+        m = torch.from_numpy(np.stack([e.map for e in exs])).to(device)
         n = exs[0].dist2.shape[0]
-        tgt = torch.tensor([e.cell[0] * n + e.cell[1] for e in exs])
-        d2 = torch.from_numpy(np.stack([e.dist2.reshape(-1) for e in exs]))
+        tgt = torch.tensor([e.cell[0] * n + e.cell[1] for e in exs], device=device)
+        d2 = torch.from_numpy(np.stack([e.dist2.reshape(-1) for e in exs])).to(device)
         logits = model(q, m)
         total = total + retrieval_loss(logits, tgt, d2, lambda_ce=lambda_ce, sigma_d=sigma_d) * len(exs)
-        logits_all.append((logits.detach(), tgt))
+        logits_all.append((logits.detach().cpu(), tgt.cpu()))
     return total / len(batch), logits_all
 
 
@@ -207,7 +209,7 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     data = TrainingSet(dataset, config.model)
-    model = CrossAttentionRetriever(config.model, data.classes)
+    model = CrossAttentionRetriever(config.model, data.classes).to(config.device)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     per_epoch = math.ceil(len(data) * config.windows_per_sample / config.batch_size)
@@ -239,7 +241,8 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
             batch = data.batch(batch, rng, augment_=config.augment)
             if not batch:
                 continue
-            loss, outs = _batch_loss(model, batch, lambda_ce=config.lambda_ce, sigma_d=config.sigma_d)
+            loss, outs = _batch_loss(model, batch, lambda_ce=config.lambda_ce, sigma_d=config.sigma_d,
+                                     device=config.device)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -265,7 +268,7 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
         if steps >= total_steps:
             break
     model.eval()
-    return TrainResult(model, history)
+    return TrainResult(model.cpu(), history)
 
 
 def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainConfig | None = None,
@@ -282,6 +285,7 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
     sig = config.sigma_d if config else 25.0
     cfg = model.cfg
     model.eval()
+    device = next(model.parameters()).device
     rows = []
     for s in dataset:
         if s.pose is None or s.query is None:
@@ -309,9 +313,10 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
             for ex in batch:
                 groups.setdefault(ex.map.shape, []).append(ex)
             for exs in groups.values():
-                grid_tok = model.encode_map(torch.from_numpy(np.stack([e.map for e in exs])))
+                grid_tok = model.encode_map(torch.from_numpy(np.stack([e.map for e in exs])).to(device))
                 t0 = time.process_time()
-                logits = model.score(torch.from_numpy(np.stack([e.query for e in exs])), grid_tok)
+                logits = model.score(torch.from_numpy(np.stack([e.query for e in exs])).to(device),
+                                     grid_tok).cpu()
                 q_time += time.process_time() - t0
                 tgt = torch.tensor([e.cell[0] * n + e.cell[1] for e in exs])
                 d2 = torch.from_numpy(np.stack([e.dist2.reshape(-1) for e in exs]))
