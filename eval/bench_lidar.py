@@ -1,0 +1,366 @@
+"""Benchmark of the lidar front end: simulated sweeps, real Argoverse 2 and nuScenes sweeps.
+
+Writes ``eval/results/lidar.md`` and pictures under ``eval/lidar/``::
+
+    .venv/bin/python eval/bench_lidar.py                 # everything (~5-10 min on one core)
+    .venv/bin/python eval/bench_lidar.py --quick         # fewer samples / windows
+
+Measured:
+
+1. Simulated lidar (``bevclassic.lidar.simulate_sweep`` in synthetic towns): per-class
+   IoU of the lidar BEV against the ground-truth render at the true pose, inside the
+   lidar's validity mask (what the matcher uses) and over the whole 100 m square; dry
+   and rain; and localization from the raw simulated sweeps (500 m windows by the
+   paper's rule, default retriever/aligner) -> R@1m/2m/5m, heading.
+2. Argoverse 2 (2 real sweeps + HD map): drivable IoU of the lidar BEV against the map
+   at the ground-truth pose, precision/recall, marking pixels on mapped
+   dividers/crossings; localization in several perturbed 500 m windows with 1 and 2
+   accumulated sweeps.
+3. nuScenes keyframe: drivable IoU against the drivable-area GeoJSON at the GT pose.
+
+Real data are read from ``$BEVCLASSIC_DATA`` (default ``../shared/data``); never copied.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bevclassic.geometry import EgoFrame, MapFrame, Pose2D, angle_diff  # noqa: E402
+from bevclassic.grid import SearchGrid  # noqa: E402
+from bevclassic.raster import CLASSES, BEVRaster, render_query  # noqa: E402
+from bevclassic.viz import colorize, save_rgb  # noqa: E402
+
+DATA = Path(os.environ.get("BEVCLASSIC_DATA", REPO.parent / "shared" / "data"))
+AV2 = DATA / "av2-pit-7fab2350"
+NUS = DATA / "nuscenes-onenorth-0061"
+PIC = REPO / "eval" / "lidar"
+FRAME = EgoFrame.square(100.0, 0.5)
+EVAL_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
+
+
+# --------------------------------------------------------------------------------------
+def iou(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> tuple[int, int]:
+    """(intersection, union) pixel counts, optionally inside ``mask``."""
+    if mask is not None:
+        pred, gt = pred & mask, gt & mask
+    return int((pred & gt).sum()), int((pred | gt).sum())
+
+
+def overlay(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Yellow = both, red = lidar only, green = map only; unknown cells dimmed."""
+    img = np.zeros(pred.shape + (3,), np.uint8)
+    img[..., 0] = pred * 220
+    img[..., 1] = gt * 200
+    img[~valid] = img[~valid] // 3 + 25
+    return img
+
+
+def side_by_side(*imgs: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.pad(i, ((2, 2), (2, 2), (0, 0)), constant_values=255) for i in imgs], 1)
+
+
+def localize_query(query: BEVRaster, vmap_window, grid, localizer):
+    """Retrieve + align one ready BEV query in one window (no segmenter)."""
+    from bevclassic.stages import SensorInput
+
+    class _Given:  # the query is already built: hand it to the localizer as its segmenter
+        def segment(self, inputs):
+            return query
+
+    localizer.segmenter = _Given()
+    return localizer.localize(SensorInput({}, {}), vmap_window, grid)
+
+
+# --------------------------------------------------------------------------------------
+def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 0):
+    from bevclassic.lidar import lidar_bev, simulate_sweep
+    from bevclassic.localizer import Localizer
+    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth import make_town
+    from bevclassic.synth.poses import sample_drive_pose
+
+    rows = {}
+    loc_rows = {}
+    pics = {}
+    loc = Localizer({})
+    for rain in (False, True):
+        inter = {c: [0, 0] for c in EVAL_CLASSES}
+        union = {c: [0, 0] for c in EVAL_CLASSES}
+        per_sample = []
+        times = []
+        errs = []
+        rng = np.random.default_rng(rng_seed)
+        k = 0
+        for seed in seeds:
+            town = make_town(seed, size_m=1000.0)
+            for _ in range(n_samples // len(seeds)):
+                pose = sample_drive_pose(town, rng)
+                cloud = simulate_sweep(town, pose, rain=rain, rng=rng)
+                t0 = time.process_time()
+                bev = lidar_bev(cloud, frame=FRAME).raster
+                times.append(time.process_time() - t0)
+                gt = render_query(town.map, pose, FRAME)
+                v = bev.valid & gt.valid
+                for c in EVAL_CLASSES:
+                    p, g = bev.layer(c) >= 0.5, gt.layer(c) >= 0.5
+                    a, b = iou(p, g, v)
+                    inter[c][0] += a
+                    union[c][0] += b
+                    a, b = iou(p, g, gt.valid)
+                    inter[c][1] += a
+                    union[c][1] += b
+                a, b = iou(bev.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5, v)
+                per_sample.append(a / max(b, 1))
+                if k < 2:
+                    pics[f"sim_{'rain' if rain else 'dry'}_{k}"] = side_by_side(
+                        colorize(bev.layers, bev.classes, bev.valid), colorize(gt.layers, gt.classes, gt.valid),
+                        overlay(bev.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5, bev.valid))
+                if k < n_loc:
+                    window = perturbed_window(pose.xy, rng, map_bounds=town.map.frame.bounds)
+                    crop = town.map.crop(window)
+                    grid = SearchGrid(crop.frame.bounds, 10)
+                    res = localize_query(bev.with_classes(crop.classes), crop, grid, loc)
+                    if res.ok and res.pose is not None:
+                        errs.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw)))))
+                    else:
+                        errs.append((math.inf, math.inf))
+                k += 1
+        cond = "rain" if rain else "dry"
+        rows[cond] = {c: (inter[c][0] / max(union[c][0], 1), inter[c][1] / max(union[c][1], 1)) for c in EVAL_CLASSES}
+        rows[cond]["_n"] = k
+        rows[cond]["_ms"] = 1000 * float(np.mean(times))
+        rows[cond]["_p10"] = float(np.percentile(per_sample, 10))
+        rows[cond]["_median"] = float(np.median(per_sample))
+        e = np.array(errs) if errs else np.zeros((0, 2))
+        loc_rows[cond] = {
+            "n": len(e),
+            **{f"R@{d}m": float(np.mean(e[:, 0] <= d)) if len(e) else float("nan") for d in (1, 2, 5)},
+            "R@2m&2deg": float(np.mean((e[:, 0] <= 2) & (e[:, 1] <= 2))) if len(e) else float("nan"),
+        }
+    return rows, loc_rows, pics
+
+
+# --------------------------------------------------------------------------------------
+def _av2_inputs():
+    from bevclassic.stages import SensorInput
+
+    poses = json.loads((AV2 / "derived" / "sweep_poses.json").read_text())["sweeps"]
+    ts = sorted(poses)
+    world = {t: Pose2D(poses[t]["x"], poses[t]["y"], math.radians(poses[t]["yaw_deg"])) for t in ts}
+
+    def inputs(current: str, history: list[str]):
+        sensors = {"lidar": f"derived/{current}.npz", "lidar_format": "npz"}
+        if history:
+            sensors["lidar_history"] = [
+                {"lidar": f"derived/{h}.npz", "lidar_format": "npz",
+                 "rel_pose": (world[current].inverse() @ world[h]).to_dict()} for h in history]
+        return SensorInput(sensors, {}, AV2)
+
+    return ts, world, inputs
+
+
+def bench_av2(n_windows: int, rng_seed: int = 1):
+    from bevclassic.localizer import Localizer
+    from bevclassic.protocol import perturbed_window
+    from bevclassic.registry import create
+    from bevclassic.vector.io import read_vector_map
+    from bevclassic.vector.rasterize import rasterize, render_vector_query
+
+    import cv2
+
+    vmap = read_vector_map(next((AV2 / "map").glob("log_map_archive_*.json")))
+    ts, world, inputs = _av2_inputs()
+    seg = create("segmenter", "lidar", {})
+    configs = [(f"sweep {ts[0][-9:]}", ts[0], []), (f"sweep {ts[1][-9:]}", ts[1], []),
+               (f"2 sweeps (now {ts[1][-9:]})", ts[1], [ts[0]]), (f"2 sweeps (now {ts[0][-9:]})", ts[0], [ts[1]])]
+    rows, loc_rows, pics = [], [], {}
+    loc = Localizer({})
+    rng = np.random.default_rng(rng_seed)
+    for label, cur, hist in configs:
+        t0 = time.process_time()
+        out = seg.build(inputs(cur, hist))
+        ms = 1000 * (time.process_time() - t0)
+        bev = out.raster
+        pose = world[cur]
+        gt = render_vector_query(vmap, pose, FRAME)
+        p, g = bev.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5
+        v = bev.valid & gt.valid
+        iv, uv = iou(p, g, v)
+        ia, ua = iou(p, g, gt.valid)
+        marks = gt.layer("divider") >= 0.5
+        cross = gt.layer("ped_crossing") >= 0.5
+        near = cv2.dilate((marks | cross).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        found = {c: (bev.layer(c) >= 0.5) for c in ("divider", "ped_crossing", "stop_line")}
+        n_mark = int(sum(f.sum() for f in found.values()))
+        on_map = int(sum((f & near).sum() for f in found.values()))
+        paint = out.markings.paint
+        rows.append({
+            "config": label, "points": out.n_points, "ms": ms,
+            "iou_valid": iv / max(uv, 1), "iou_full": ia / max(ua, 1),
+            "precision": int((p & g).sum()) / max(int(p.sum()), 1),
+            "recall_valid": int((p & g & v).sum()) / max(int((g & v).sum()), 1),
+            "area": float(p.sum() * 0.25), "valid_area": float(bev.valid.sum() * 0.25),
+            "mark_px": n_mark, "mark_on_map": on_map,
+            "paint_px": int(paint.sum()), "paint_on_map": int((paint & near).sum()),
+        })
+        if not hist or label.endswith(ts[1][-9:] + ")"):
+            pics[f"av2_{label.split()[0]}_{cur[-9:]}"] = side_by_side(
+                colorize(bev.layers, bev.classes, bev.valid), colorize(gt.layers, gt.classes, gt.valid),
+                overlay(p, g, bev.valid))
+        # localization: several 500 m windows around perturbed positions, no prior
+        errs = []
+        for _ in range(n_windows):
+            b = (pose.x - 300.0, pose.y - 300.0, pose.x + 300.0, pose.y + 300.0)
+            window = perturbed_window(pose.xy, rng, map_bounds=b)
+            mr = rasterize(vmap, MapFrame(window, 0.5))
+            grid = SearchGrid(mr.frame.bounds, 10)
+            res = localize_query(bev.with_classes(mr.classes), mr, grid, loc)
+            if res.ok and res.pose is not None:
+                errs.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw)))))
+            else:
+                errs.append((math.inf, math.inf))
+        e = np.array(errs)
+        loc_rows.append({"config": label, "n": len(e), "median_m": float(np.median(e[:, 0])),
+                         "median_deg": float(np.median(e[:, 1])),
+                         "ok_2m_2deg": int(np.sum((e[:, 0] <= 2) & (e[:, 1] <= 2))),
+                         "R@5m": float(np.mean(e[:, 0] <= 5))})
+    return rows, loc_rows, pics
+
+
+# --------------------------------------------------------------------------------------
+def bench_nuscenes():
+    from bevclassic.registry import create
+    from bevclassic.stages import SensorInput
+    from bevclassic.vector.io import read_vector_map
+    from bevclassic.vector.rasterize import render_vector_query
+
+    calib = json.loads((NUS / "sample" / "calib_pose.json").read_text())
+    e2g = np.asarray(calib["ego2global"], float)
+    pose = Pose2D.from_matrix(e2g)
+    sensors = {"lidar": calib["lidar"]["file"], "lidar_format": "nuscenes_bin",
+               "T_ego_lidar": calib["lidar"]["lidar2ego"]}
+    seg = create("segmenter", "lidar", {})
+    t0 = time.process_time()
+    out = seg.build(SensorInput(sensors, {}, NUS / "sample"))
+    ms = 1000 * (time.process_time() - t0)
+    bev = out.raster
+    vmap = read_vector_map(NUS / "maps" / "onenorth_drivable_area.json", "geojson",
+                           default_class="drivable_area")
+    gt = render_vector_query(vmap, pose, FRAME)
+    p, g = bev.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5
+    v = bev.valid & gt.valid
+    iv, uv = iou(p, g, v)
+    ia, ua = iou(p, g, gt.valid)
+    row = {"points": out.n_points, "ms": ms, "iou_valid": iv / max(uv, 1), "iou_full": ia / max(ua, 1),
+           "precision": int((p & g).sum()) / max(int(p.sum()), 1),
+           "recall_valid": int((p & g & v).sum()) / max(int((g & v).sum()), 1),
+           "area": float(p.sum() * 0.25), "valid_area": float(bev.valid.sum() * 0.25),
+           "pose": (pose.x, pose.y, math.degrees(pose.yaw))}
+    pic = side_by_side(colorize(bev.layers, bev.classes, bev.valid), colorize(gt.layers, gt.classes, gt.valid),
+                       overlay(p, g, bev.valid))
+    return row, {"nuscenes_keyframe": pic}
+
+
+# --------------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer samples and windows")
+    ap.add_argument("--out", default=str(REPO / "eval" / "results" / "lidar.md"))
+    ap.add_argument("--skip-sim", action="store_true")
+    ap.add_argument("--skip-loc", action="store_true", help="no localization runs")
+    args = ap.parse_args(argv)
+    n_sim = 10 if args.quick else 30
+    n_loc = 0 if args.skip_loc else (4 if args.quick else 12)
+    n_win = 0 if args.skip_loc else (2 if args.quick else 5)
+    cmd = "python eval/bench_lidar.py" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
+    lines = ["# Lidar front end benchmark", "",
+             f"Command: `{cmd}` (from the repository root, venv python; real data from "
+             "`$BEVCLASSIC_DATA`, default `../shared/data`).", "",
+             f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. Timings are `time.process_time()` "
+             "(one core) per sweep, BEV only.", ""]
+    pics = {}
+    if not args.skip_sim:
+        rows, loc_rows, p = bench_simulated(n_sim, n_loc)
+        pics.update(p)
+        lines += ["## Simulated lidar (32 beams, -30..+10 deg, 0.3 deg azimuth) in synthetic towns", "",
+                  "IoU of the lidar BEV against the ground-truth render at the true pose, pooled over "
+                  "samples. *valid*: inside the lidar's validity mask (observed cells, what the matcher "
+                  "compares); *full*: the whole 100 m x 100 m square (unobserved cells count as misses).", "",
+                  "| condition | samples | " + " | ".join(f"{c} valid / full" for c in EVAL_CLASSES)
+                  + " | drivable per-sample median / p10 | ms/sweep |",
+                  "|---|---|" + "---|" * len(EVAL_CLASSES) + "---|---|"]
+        for cond, r in rows.items():
+            lines.append(f"| {cond} | {r['_n']} | " + " | ".join(f"{r[c][0]:.2f} / {r[c][1]:.2f}" for c in EVAL_CLASSES)
+                         + f" | {r['_median']:.2f} / {r['_p10']:.2f} | {r['_ms']:.0f} |")
+        if n_loc:
+            lines += ["", "Localization from raw simulated sweeps (500 m windows, truth offset uniform "
+                          "+-200 m per axis, heading unknown; localizer defaults: pyramid retriever + "
+                          "correlation aligner):", "",
+                      "| condition | samples | R@1m | R@2m | R@5m | R@2m and 2 deg |", "|---|---|---|---|---|---|"]
+            for cond, r in loc_rows.items():
+                lines.append(f"| {cond} | {r['n']} | {r['R@1m']:.2f} | {r['R@2m']:.2f} | {r['R@5m']:.2f} | "
+                             f"{r['R@2m&2deg']:.2f} |")
+        lines.append("")
+    if AV2.exists():
+        rows, loc_rows, p = bench_av2(n_win)
+        pics.update(p)
+        lines += ["## Argoverse 2 (Pittsburgh, 2 real sweeps, HD map at the ground-truth pose)", "",
+                  "Prototype (one RANSAC plane, fixed intensity threshold): drivable IoU 0.17, ~600 m2, "
+                  "1-2 marking pixels.", "",
+                  "| input | points | drivable IoU valid | IoU full | precision | recall (valid) | drivable m2 "
+                  "| observed m2 | marking px (on mapped divider/crossing +-0.5 m) | paint px (on map) | ms |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            prec_m = r["mark_on_map"] / max(r["mark_px"], 1)
+            prec_p = r["paint_on_map"] / max(r["paint_px"], 1)
+            lines.append(f"| {r['config']} | {r['points']} | {r['iou_valid']:.2f} | {r['iou_full']:.2f} | "
+                         f"{r['precision']:.2f} | {r['recall_valid']:.2f} | {r['area']:.0f} | {r['valid_area']:.0f} | "
+                         f"{r['mark_px']} ({r['mark_on_map']}, {prec_m:.2f}) | {r['paint_px']} ({r['paint_on_map']}, "
+                         f"{prec_p:.2f}) | {r['ms']:.0f} |")
+        if n_win:
+            lines += ["", f"Localization of each input in {n_win} windows of 500 m around perturbed positions "
+                          "(paper rule, no prior; AV2 map rasterized over each window, empty outside the "
+                          "mapped area; localizer defaults). Goal: <= 2 m and <= 2 deg.", "",
+                      "| input | windows | median error m | median heading error deg | within 2 m & 2 deg | R@5m |",
+                      "|---|---|---|---|---|---|"]
+            for r in loc_rows:
+                lines.append(f"| {r['config']} | {r['n']} | {r['median_m']:.1f} | {r['median_deg']:.1f} | "
+                             f"{r['ok_2m_2deg']}/{r['n']} | {r['R@5m']:.2f} |")
+        lines.append("")
+    else:
+        lines += [f"Argoverse 2 data not found at {AV2}: skipped.", ""]
+    if NUS.exists():
+        r, p = bench_nuscenes()
+        pics.update(p)
+        lines += ["## nuScenes keyframe (singapore-onenorth, 32-beam lidar) against the drivable-area map", "",
+                  "| points | drivable IoU valid | IoU full | precision | recall (valid) | drivable m2 | observed m2 | ms |",
+                  "|---|---|---|---|---|---|---|---|",
+                  f"| {r['points']} | {r['iou_valid']:.2f} | {r['iou_full']:.2f} | {r['precision']:.2f} | "
+                  f"{r['recall_valid']:.2f} | {r['area']:.0f} | {r['valid_area']:.0f} | {r['ms']:.0f} |", ""]
+    else:
+        lines += [f"nuScenes data not found at {NUS}: skipped.", ""]
+    PIC.mkdir(parents=True, exist_ok=True)
+    for name, img in pics.items():
+        save_rgb(PIC / f"{name}.png", img)
+    lines += ["Pictures (`eval/lidar/`): lidar BEV | ground truth | drivable overlay "
+              "(yellow both, red lidar only, green map only, dimmed = unobserved): "
+              + ", ".join(f"`{n}.png`" for n in pics), ""]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
