@@ -83,6 +83,9 @@ def main(argv=None) -> int:
     ap.add_argument("--levels", nargs="+", default=["clean", "noisy"])
     ap.add_argument("--maps", nargs="+", default=None, help="subset of map names (default: all)")
     ap.add_argument("--work", default=str(REPO / "runs" / "realmaps"))
+    ap.add_argument("--history-maps", nargs="*", default=["nuscenes-onenorth", "nuscenes-hollandvillage"],
+                    help="maps that also get a noisy dataset with history, evaluated at frames 1 and K")
+    ap.add_argument("--history-frames", type=int, default=4, help="K for --history-maps (default 4)")
     args = ap.parse_args(argv)
     data = Path(args.data)
     if args.localize:
@@ -189,12 +192,12 @@ def _characterize(ds_dir: Path) -> dict:
     return {"drivable": float(c[0]), "classes": int((c > 0).sum()), "single_class_windows": single / len(cover)}
 
 
-def _build(name: str, level: str, data: Path, work: Path, samples: int) -> Path:
+def _build(name: str, level: str, data: Path, work: Path, samples: int, frames: int = 1) -> Path:
     from bevclassic.builders import build_from_map
     from bevclassic.dataset import Dataset
     from bevclassic.synth import write_dataset
 
-    out = work / "data" / f"{name}_{level}_n{samples}"
+    out = work / "data" / (f"{name}_{level}_n{samples}" + (f"_f{frames}" if frames > 1 else ""))
     if (out / "samples.jsonl").is_file():
         try:
             if len(Dataset(out)) == samples:
@@ -203,10 +206,10 @@ def _build(name: str, level: str, data: Path, work: Path, samples: int) -> Path:
             pass
     rel, fmt = MAPS[name]
     if fmt == "synth":
-        write_dataset(out, seed=0, samples=samples, level=level, overwrite=True)
+        write_dataset(out, seed=0, samples=samples, level=level, frames=frames, overwrite=True)
     else:
         build_from_map(read_vector_map(data / rel, fmt), out, samples=samples, level=level, seed=0,
-                       name=name, overwrite=True)
+                       frames=frames, name=name, overwrite=True)
     return out
 
 
@@ -240,8 +243,25 @@ def localize(args, data: Path) -> int:
                              *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
                              "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
                 print(" | ".join(rows[-1]), flush=True)
+    hist_rows = []
+    ran = [p for p in args.presets if not any(n.startswith(f"preset `{p}`") for n in notes)]
+    K = args.history_frames
+    for name in (args.history_maps if ran else []):
+        ds = _build(name, "noisy", data, work, args.samples, frames=K)
+        for k in (1, K):
+            label, cfg = resolve(ran[0], {"frames": k})
+            run = evaluate(ds, work / "runs" / f"{name}_noisy_f{K}_{ran[0]}_k{k}", cfg, label=label, plots=False)
+            o = run.metrics["splits"]["overall"]
+            t = run.metrics.get("timing") or {}
+            pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+            hist_rows.append((name, "noisy", ran[0], str(k), str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
+                              *(pct(o["recall_m"].get(j)) for j in ("1", "2", "5", "10")),
+                              "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
+            print(" | ".join(hist_rows[-1]), flush=True)
     cmd = ".venv/bin/python eval/bench_realmaps.py --localize --presets " + " ".join(args.presets) + \
-        f" --samples {args.samples} --levels " + " ".join(args.levels)
+        f" --samples {args.samples} --levels " + " ".join(args.levels) + \
+        (" --history-maps " + " ".join(args.history_maps) + f" --history-frames {K}" if args.history_maps
+         else " --history-maps")
     lines = ["# Localization on real maps (from-map datasets) beside synthetic towns and the paper", "",
              f"Command: `{cmd}` (datasets and runs under `runs/realmaps`, resumable). Each dataset: "
              f"{args.samples} samples by the paper's protocol (pose on the drivable area heading along the road, "
@@ -255,6 +275,12 @@ def localize(args, data: Path) -> int:
               "| " + " | ".join((PAPER_GT[0], "-", "-", "-") + PAPER_GT[1:]) + " |", ""]
     if notes:
         lines += ["Notes: " + "; ".join(notes), ""]
+    if hist_rows:
+        lines += [f"## Multi-frame: the same noisy samples with {K - 1} history frames (5 m apart, odometry drift)",
+                  "", "| map | level | preset | frames | queries | top-1x1 % | top-3x3 % | R@1 m % | R@2 m % "
+                  "| R@5 m % | R@10 m % | CPU ms/query |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| " + " | ".join(r) + " |" for r in hist_rows]
+        lines += [""]
     lines += ["## What the windows of each map look like", "",
               "| map | mean drivable share of a window | classes present | windows with one class |",
               "|---|---|---|---|"]
