@@ -21,7 +21,7 @@ from ..raster import BEVRaster, MapRaster, render_query
 from ..vector.model import VectorMap
 from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
 
-__all__ = ["SHARED_MAX_PX", "MapStore", "BuildSummary", "sample_road_pose", "road_heading",
+__all__ = ["SHARED_MAX_PX", "MapStore", "BuildSummary", "RoadSampler", "sample_road_pose", "road_heading",
            "poses_back_along"]
 
 #: Largest map (pixels per layer) that is written once and shared by all samples.
@@ -117,7 +117,7 @@ def road_heading(drivable: np.ndarray, frame: MapFrame, xy, *, radius_m: float =
     """Direction (radians, in [0, pi)) of the road through ``xy``.
 
     The principal axis of the drivable pixels within ``radius_m`` when they are clearly
-    elongated (eigenvalue ratio > 2: a road, also near its end); otherwise (junctions,
+    elongated (eigenvalue ratio > 4: a road, also near its end); otherwise (junctions,
     squares) the longest drivable chord through ``xy``, from rays cast both ways at every
     ``step_deg`` up to ``reach_m``.
     """
@@ -132,7 +132,7 @@ def road_heading(drivable: np.ndarray, frame: MapFrame, xy, *, radius_m: float =
     if disc.sum() >= 10:
         cov = np.cov(np.stack([dx[disc], dy[disc]]))
         evals, evecs = np.linalg.eigh(cov)
-        if evals[1] > 2.0 * max(evals[0], 1e-9):
+        if evals[1] > 4.0 * max(evals[0], 1e-9):
             v = evecs[:, 1]
             return float(math.atan2(v[1], v[0]) % math.pi)
     return _longest_chord(drivable, frame, xy, reach_m=reach_m, step_deg=step_deg)
@@ -180,74 +180,106 @@ def _longest_chord(drivable, frame, xy, *, reach_m, step_deg) -> float:
     return float(((a + b) / 2) % math.pi)
 
 
-def sample_road_pose(vmap: VectorMap, drivable: np.ndarray, frame: MapFrame, rng: np.random.Generator, *,
-                     heading_noise_deg: float = 2.0, lateral_noise_m: float = 0.3, margin_m: float = 0.0,
-                     max_tries: int = 500) -> Pose2D:
-    """A pose of a vehicle on the map's drivable area, heading along the road.
+class RoadSampler:
+    """Poses on the drivable area of a vector map, without rasterizing the whole map.
 
-    With lane centerlines (Lanelet2, Argoverse 2) a lane is drawn with probability
-    proportional to its length, a point uniformly along it, and the heading is the lane
-    tangent (driving direction); otherwise a drivable pixel is drawn uniformly and the
-    heading follows :func:`road_heading` with a random travel direction. Gaussian
-    lane-keeping noise is added to both; the pose always lies on ``drivable``.
+    Points are drawn from the ``drivable_area`` polygons (polygon chosen with
+    probability proportional to its area, then uniformly inside it); the road direction
+    at a point comes from a small raster patch around it (:func:`road_heading`).
 
     Parameters
     ----------
-    drivable : (H, W) bool on ``frame``.
-    margin_m : keep the pose this far inside the frame.
+    vmap : VectorMap with at least one drivable_area feature.
+    bounds : (x_min, y_min, x_max, y_max); poses stay inside (default: the map bounds).
+    resolution : metres per pixel of the heading patches.
     """
-    x0, y0, x1, y1 = frame.bounds
-    H, W = frame.shape
 
-    def on_road(xy) -> bool:
-        if not (x0 + margin_m <= xy[0] <= x1 - margin_m and y0 + margin_m <= xy[1] <= y1 - margin_m):
+    def __init__(self, vmap: VectorMap, *, bounds=None, resolution: float = 0.5):
+        import shapely
+
+        self.vmap = vmap
+        self.areas = [f.geometry for f in vmap.of_class("drivable_area")]
+        if not self.areas:
+            raise InputError("the map has no drivable area to put a vehicle on", file=vmap.source or None,
+                             key="drivable_area")
+        a = np.array([g.area for g in self.areas])
+        self.p = a / a.sum()
+        self.tree = shapely.STRtree(self.areas)
+        self.bounds = tuple(bounds) if bounds is not None else vmap.bounds
+        self.resolution = resolution
+
+    def on_road(self, xy) -> bool:
+        import shapely
+
+        x0, y0, x1, y1 = self.bounds
+        if not (x0 <= xy[0] <= x1 and y0 <= xy[1] <= y1):
             return False
-        r, c = frame.rowcol(np.asarray(xy, float))
-        return bool(0 <= r < H and 0 <= c < W and drivable[r, c])
+        return len(self.tree.query(shapely.Point(float(xy[0]), float(xy[1])), predicate="intersects")) > 0
 
-    lanes = [ln for ln in vmap.lanes if ln.length > 1.0]
+    def random_point(self, rng: np.random.Generator) -> np.ndarray:
+        import shapely
+
+        for _ in range(1000):
+            g = self.areas[int(rng.choice(len(self.areas), p=self.p))]
+            bx0, by0, bx1, by1 = g.bounds
+            xy = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1)])
+            if shapely.contains_xy(g, xy[0], xy[1]):
+                return xy
+        raise InputError("could not draw a point inside the drivable area", file=self.vmap.source or None,
+                         key="drivable_area")
+
+    def heading(self, xy, *, reach_m: float = 60.0) -> float:
+        """Road axis (radians in [0, pi)) at ``xy`` from a local raster patch."""
+        r = reach_m + 2.0
+        frame = map_frame_for((xy[0] - r, xy[1] - r, xy[0] + r, xy[1] + r), self.resolution)
+        layer = rasterize(self.vmap, frame, classes=("drivable_area",)).layers[0]
+        return road_heading(layer, frame, xy, reach_m=reach_m)
+
+
+def sample_road_pose(sampler: RoadSampler, rng: np.random.Generator, *, heading_noise_deg: float = 2.0,
+                     lateral_noise_m: float = 0.3, max_tries: int = 500) -> Pose2D:
+    """A pose of a vehicle on the map's drivable area, heading along the road.
+
+    With lane centerlines (Lanelet2, Argoverse 2: ``VectorMap.lanes``) a lane is drawn
+    with probability proportional to its length, a point uniformly along it, and the
+    heading is the lane tangent (driving direction); otherwise a drivable point is drawn
+    uniformly and the heading follows :meth:`RoadSampler.heading` with a random travel
+    direction. Gaussian lane-keeping noise is added to both; the pose always lies on
+    the drivable area and inside ``sampler.bounds``.
+    """
+    lanes = [ln for ln in sampler.vmap.lanes if ln.length > 1.0]
     lengths = np.array([ln.length for ln in lanes])
-    flat = None
     for _ in range(max_tries):
         if lanes:
             ln = lanes[int(rng.choice(len(lanes), p=lengths / lengths.sum()))]
             s = rng.uniform(0, ln.length)
             p = np.asarray(ln.interpolate(s).coords[0])
-            q = np.asarray(ln.interpolate(min(ln.length, s + 0.5)).coords[0])
-            q0 = np.asarray(ln.interpolate(max(0.0, s - 0.5)).coords[0])
-            d = q - q0
+            d = (np.asarray(ln.interpolate(min(ln.length, s + 0.5)).coords[0])
+                 - np.asarray(ln.interpolate(max(0.0, s - 0.5)).coords[0]))
             yaw = math.atan2(d[1], d[0])
-            normal = np.array([-math.sin(yaw), math.cos(yaw)])
-            xy = p + normal * rng.normal(0, lateral_noise_m)
+            xy = p + np.array([-math.sin(yaw), math.cos(yaw)]) * rng.normal(0, lateral_noise_m)
         else:
-            if flat is None:
-                flat = np.flatnonzero(drivable)
-                if flat.size == 0:
-                    raise InputError("the map has no drivable area to put a vehicle on",
-                                     file=vmap.source or None, key="drivable_area")
-            k = flat[rng.integers(flat.size)]
-            r, c = divmod(int(k), W)
-            xy = frame.pixel_center(r, c) + rng.uniform(-0.5, 0.5, 2) * frame.resolution
-            yaw = road_heading(drivable, frame, xy) + (math.pi if rng.random() < 0.5 else 0.0)
-        if on_road(xy):
+            xy = sampler.random_point(rng)
+            yaw = sampler.heading(xy) + (math.pi if rng.random() < 0.5 else 0.0)
+        if sampler.on_road(xy):
             return Pose2D(float(xy[0]), float(xy[1]),
                           wrap_angle(yaw + math.radians(rng.normal(0, heading_noise_deg))))
-    raise InputError(f"no pose on the drivable area after {max_tries} tries (map too small for the "
-                     f"margin of {margin_m} m?)", file=vmap.source or None, key="drivable_area")
+    raise InputError(f"no pose on the drivable area after {max_tries} tries",
+                     file=sampler.vmap.source or None, key="drivable_area")
 
 
-def poses_back_along(pose: Pose2D, n: int, step_m: float, drivable: np.ndarray, frame: MapFrame) -> list[Pose2D]:
+def poses_back_along(pose: Pose2D, n: int, step_m: float, sampler: RoadSampler) -> list[Pose2D]:
     """``n`` earlier poses, oldest first, ``step_m`` apart behind ``pose``, bending with the road.
 
-    Each step goes back along the current heading, re-aimed at the drivable direction
-    nearest to it (:func:`road_heading`), like a vehicle that followed the road.
+    Each step goes back along the current heading, re-aimed at the road axis there
+    (:meth:`RoadSampler.heading`), like a vehicle that followed the road.
     """
     out = []
     cur = pose
     for _ in range(n):
         back = cur.yaw + math.pi
         xy = cur.xy + step_m * np.array([math.cos(back), math.sin(back)])
-        axis = road_heading(drivable, frame, xy, reach_m=15.0)
+        axis = sampler.heading(xy, reach_m=15.0)
         # of the two directions along the road axis, keep the one closest to our heading
         yaw = min((axis, axis + math.pi), key=lambda a: abs(wrap_angle(a - cur.yaw)))
         cur = Pose2D(float(xy[0]), float(xy[1]), wrap_angle(yaw))

@@ -25,7 +25,7 @@ from ..geometry import EgoFrame
 from ..protocol import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.model import VectorMap
-from .common import BuildSummary, MapStore, poses_back_along, sample_road_pose
+from .common import BuildSummary, MapStore, RoadSampler, poses_back_along, sample_road_pose
 
 __all__ = ["build_from_map"]
 
@@ -64,10 +64,7 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     qframe = EgoFrame.square(query_m, resolution)
     with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
         store = MapStore(w, vmap, name=name, resolution=resolution, window_m=window_m, mode=map_mode)
-        # the drivable layer of the whole canvas is the one full-size array kept (1 bit/px)
-        drivable_frame = store.frame
-        drivable = (store.shared_raster().layer("drivable_area") if store.mode == "shared" else
-                    _drivable_only(vmap, drivable_frame))
+        sampler = RoadSampler(vmap, bounds=store.bounds, resolution=resolution)
         (out / "from_map.json").write_text(json.dumps({
             "generator": "bevclassic.builders.build_from_map", "map": vmap.source, "map_frame": vmap.frame,
             "map_bounds": list(store.bounds), "map_mode": store.mode, "seed": seed, "samples": samples,
@@ -77,7 +74,7 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
         for i in range(samples):
             sid = f"{name}_{i:05d}"
             rng = sample_rng(seed, i, stream=_POSE)
-            pose = sample_road_pose(vmap, drivable, drivable_frame, rng)
+            pose = sample_road_pose(sampler, rng)
             window = perturbed_window(pose.xy, rng, map_bounds=store.bounds, window_m=window_m,
                                       max_offset_m=max_offset_m, resolution=resolution)
             map_rel, _ = store.map_for(sid, window)
@@ -86,7 +83,7 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
             qrel, qvrel = w.write_query(sid, q, write_valid=True)
             history = []
             if frames > 1:
-                earlier = poses_back_along(pose, frames - 1, step_m, drivable, drivable_frame)
+                earlier = poses_back_along(pose, frames - 1, step_m, sampler)
                 rel = odometry_rel_poses(pose, earlier, sample_rng(seed, i, stream=_HISTORY), OdometryNoise())
                 for j, (p, rp) in enumerate(zip(earlier, rel)):
                     hq = corrupt(store.query(p, qframe), lv, crng)
@@ -99,8 +96,3 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
                 progress(1)
     return BuildSummary(out, samples, store.n_maps, store.mode)
 
-
-def _drivable_only(vmap: VectorMap, frame):
-    from ..vector.rasterize import rasterize
-
-    return rasterize(vmap, frame, classes=("drivable_area",)).layers[0]
