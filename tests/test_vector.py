@@ -286,3 +286,18 @@ def test_map_render_cli_writes_bitmask_sidecar_and_preview(tmp_path, capsys):
     bad.write_text("{")
     assert cli_main(["map", "info", str(bad), "--format", "nuscenes"]) == 1
     assert "bad.json" in capsys.readouterr().err
+
+
+def test_geojson_in_wgs84_is_projected_to_metres(tmp_path):
+    # a 0.001 deg x 0.001 deg square at 49 N: 73.2 m east-west, 111.2 m north-south
+    ring = [[8.4, 49.0], [8.401, 49.0], [8.401, 49.001], [8.4, 49.001], [8.4, 49.0]]
+    p = tmp_path / "square_walkway.geojson"
+    p.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
+    vm = read_vector_map(p, "geojson", wgs84=True)
+    x0, y0, x1, y1 = vm.bounds
+    assert x1 - x0 == pytest.approx(73.2, abs=0.2) and y1 - y0 == pytest.approx(111.2, abs=0.2)
+    assert "enu(" in vm.frame
+    with pytest.raises(InputError, match="not longitude/latitude"):
+        (tmp_path / "m.geojson").write_text(json.dumps({"type": "Polygon", "coordinates": [
+            [[0, 0], [500, 0], [500, 500], [0, 0]]]}))
+        read_vector_map(tmp_path / "m.geojson", "geojson", default_class="walkway", wgs84=True)

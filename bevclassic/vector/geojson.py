@@ -10,7 +10,11 @@ files) takes ``default_class``, or the class named in the file name
 (``onenorth_drivable_area.json`` -> ``drivable_area``).
 
 Coordinates are used as they are: they must already be metres in a local frame
-(x east, y north). Lines may carry ``width_m`` and ``dashed`` properties.
+(x east, y north), as in the nuScenes files. Standard WGS84 GeoJSON (longitude,
+latitude) is read with ``wgs84=True``: coordinates are projected to the local tangent
+plane about the centre of their bounding box, as for Lanelet2
+(:class:`~bevclassic.vector.lanelet2.LocalTangentPlane`). Lines may carry ``width_m``
+and ``dashed`` properties.
 """
 from __future__ import annotations
 
@@ -39,7 +43,7 @@ def _class_from_name(path: Path) -> str | None:
 
 def read_geojson(path: str | Path, *, class_property: str = "layer", default_class: str | None = None,
                  class_map: Mapping[str, str] | None = None, dash_m: tuple[float, float] = (3.0, 6.0),
-                 ) -> VectorMap:
+                 wgs84: bool = False) -> VectorMap:
     """Read a GeoJSON file into a :class:`VectorMap`.
 
     Parameters
@@ -50,6 +54,8 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         default: inferred from the file name when it names exactly one class.
     class_map : property value -> class (default :data:`DEFAULT_CLASS_MAP`).
     dash_m : (on, off) metres for lines with ``"dashed": true``.
+    wgs84 : coordinates are (longitude, latitude) degrees; project them to a local
+        tangent plane (frame ``geojson:<stem>:enu(lat0,lon0)``).
     """
     path = Path(path)
     src = str(path)
@@ -75,6 +81,7 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
     else:
         raise InputError(f"unsupported GeoJSON type {d['type']!r}", file=path, key="type")
 
+    project = _wgs84_projector(items, path) if wgs84 else None
     repairs: list[str] = []
     features = []
     skipped: dict[str, int] = {}
@@ -99,6 +106,8 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
             continue
         if not isinstance(coords, list) or not coords:
             raise InputError("empty geometry", file=path, key=f"{key}.geometry.coordinates")
+        if project is not None:
+            coords = project(coords)
         if gtype in ("Polygon", "MultiPolygon"):
             polys = [coords] if gtype == "Polygon" else coords
             for j, rings in enumerate(polys):
@@ -116,8 +125,41 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                                           width_m=props.get("width_m"), dash_m=dash_m if dashed else None,
                                           source=src))
     notes = tuple(f"skipped {n} feature(s) of {k!r}" for k, n in sorted(skipped.items()))
-    return VectorMap(tuple(features), frame=f"geojson:{path.stem}", source=src, repairs=tuple(repairs),
-                     notes=notes)
+    frame = f"geojson:{path.stem}" + (f":{project.name.split(':', 1)[1]}" if project is not None else "")
+    return VectorMap(tuple(features), frame=frame, source=src, repairs=tuple(repairs), notes=notes)
+
+
+def _wgs84_projector(items, path):
+    """A function mapping nested [lon, lat] lists to [east, north] metres (with ``.name``)."""
+    import numpy as np
+
+    from .lanelet2 import LocalTangentPlane
+
+    pts = []
+
+    def collect(c):
+        if c and isinstance(c[0], (int, float)):
+            pts.append(c[:2])
+        else:
+            for x in c:
+                collect(x)
+    for _, feat in items:
+        g = feat.get("geometry") if isinstance(feat, Mapping) else None
+        if isinstance(g, Mapping) and isinstance(g.get("coordinates"), list):
+            collect(g["coordinates"])
+    if not pts:
+        raise InputError("no coordinates to project", file=path)
+    a = np.asarray(pts, float)
+    if np.abs(a[:, 0]).max() > 180 or np.abs(a[:, 1]).max() > 90:
+        raise InputError("wgs84=True but coordinates are not longitude/latitude degrees", file=path)
+    tp = LocalTangentPlane((a[:, 1].min() + a[:, 1].max()) / 2, (a[:, 0].min() + a[:, 0].max()) / 2)
+
+    def project(c):
+        if c and isinstance(c[0], (int, float)):
+            return tp.forward(np.array([c[1]]), np.array([c[0]]))[0].tolist()
+        return [project(x) for x in c]
+    project.name = tp.name
+    return project
 
 
 def write_geojson(vmap: VectorMap, path: str | Path) -> Path:
