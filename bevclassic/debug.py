@@ -209,18 +209,27 @@ def _matches_picture(debug: dict, result: LocalizationResult, window) -> np.ndar
     return canvas
 
 
-def _tile(images: list[np.ndarray], height: int = 420) -> np.ndarray:
+def _tile(images: list[np.ndarray], height: int = 440, per_row: int = 3) -> np.ndarray:
+    """Panels scaled to one height, ``per_row`` to a row, rows stacked (padded right)."""
     import cv2
 
-    row = []
+    scaled = []
     for img in images:
         s = height / img.shape[0]
-        row.append(cv2.resize(img, (max(1, round(img.shape[1] * s)), height), interpolation=cv2.INTER_AREA))
-    gap = np.full((height, 6, 3), 255, np.uint8)
-    out = []
-    for i, r in enumerate(row):
-        out += ([gap] if i else []) + [r]
-    return np.hstack(out)
+        scaled.append(cv2.resize(img, (max(1, round(img.shape[1] * s)), height), interpolation=cv2.INTER_AREA))
+    rows = []
+    for k in range(0, len(scaled), per_row):
+        parts = []
+        for i, r in enumerate(scaled[k:k + per_row]):
+            parts += ([np.full((height, 6, 3), 255, np.uint8)] if i else []) + [r]
+        rows.append(np.hstack(parts))
+    width = max(r.shape[1] for r in rows)
+    padded = []
+    for i, r in enumerate(rows):
+        if i:
+            padded.append(np.full((6, width, 3), 255, np.uint8))
+        padded.append(np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))))
+    return np.vstack(padded)
 
 
 def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path, *,

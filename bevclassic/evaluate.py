@@ -13,7 +13,8 @@ repaired first), so a killed run restarted with the same command loses no finish
 sample and duplicates none. A sample that fails or raises is written with
 ``ok: false`` and its ``reason``; nothing is dropped.
 
-Parallel: ``workers > 1`` starts one process pool; each worker opens the dataset
+Parallel: ``workers > 1`` starts one process pool (``spawn``: a script calling
+:func:`evaluate` must guard its entry point with ``if __name__ == "__main__":``); each worker opens the dataset
 itself and builds its own localizer. Samples are ordered by (map, window) and
 handed out in contiguous chunks, so a worker holds one map window (and the
 retriever's index of it) at a time and reuses the index for consecutive samples
@@ -173,9 +174,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     on_result : called with each new prediction as it is written (progress bars).
     on_start : called once with (samples to run now, samples already done).
     """
-    from .localizer import LocalizerConfig
-
-    from .localizer import Localizer
+    from .localizer import Localizer, LocalizerConfig
 
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
     Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
@@ -222,35 +221,61 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files))
 
 
+def _localize_chunk(ids: list[str]) -> list[Prediction]:
+    return [_localize_one(i) for i in ids]
+
+
 def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: PredictionWriter,
               on_result) -> None:
     import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
-    # contiguous chunks keep each worker on one window; small enough to balance 2 workers
-    chunk = max(1, min(16, len(ids) // (4 * workers) or 1))
-    ctx = mp.get_context("spawn")  # fork + OpenCV/BLAS threads can deadlock
+    # contiguous chunks keep each worker on one window (and its index); small, so that a
+    # killed run loses little in-flight work and 2 workers stay balanced
+    size = max(1, min(8, len(ids) // (4 * workers) or 1))
+    chunks = [ids[i:i + size] for i in range(0, len(ids), size)]
     saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-    for k in saved:
+    for k in saved:  # one process per core: BLAS / OpenMP threads in each would fight the others
         os.environ[k] = "1"
     try:
-        pool = ctx.Pool(workers, initializer=_init_state, initargs=(root, cfg))
+        # spawn, not fork: fork after OpenCV / BLAS threads ran can deadlock. The executor
+        # (unlike multiprocessing.Pool) raises BrokenProcessPool when a worker dies instead
+        # of respawning it forever.
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_state,
+                                 initargs=(root, cfg)) as ex:
+            pending = set()
+            queue = iter(chunks)
+            try:
+                for c in queue:  # keep two chunks per worker in flight, hand out the rest in order
+                    pending.add(ex.submit(_localize_chunk, c))
+                    if len(pending) >= 2 * workers:
+                        break
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        for pred in fut.result():
+                            writer.write(pred)
+                            if on_result:
+                                on_result(pred)
+                        nxt = next(queue, None)
+                        if nxt is not None:
+                            pending.add(ex.submit(_localize_chunk, nxt))
+            except BrokenProcessPool as e:
+                raise RuntimeError("an eval worker process died (out of memory, a crash in a native "
+                                   "library, or a script calling evaluate(workers > 1) without an "
+                                   "`if __name__ == '__main__':` guard); finished samples are kept in "
+                                   "predictions.jsonl, re-run to resume") from e
+            except BaseException:
+                for fut in pending:
+                    fut.cancel()
+                raise
     finally:
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-    try:
-        for pred in pool.imap_unordered(_localize_one, ids, chunksize=chunk):
-            writer.write(pred)
-            if on_result:
-                on_result(pred)
-        pool.close()
-    except BaseException:
-        pool.terminate()
-        raise
-    finally:
-        pool.join()
 
 
 def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:

@@ -93,6 +93,16 @@ def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> P
             ax.annotate(("fail" if not math.isfinite(m) else "") + f" n={c}", (x, y), fontsize=7,
                         textcoords="offset points", xytext=(0, 5), ha="center")
         ax.set_ylim(0, top * 1.15)
+        # the median hides failures: the recall per bin shows them
+        r2 = []
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (off >= a) & (off <= b) if b == edges[-1] else (off >= a) & (off < b)
+            if sel.any():
+                r2.append(float(np.mean(err[sel] <= 2.0)))
+        ax2 = ax.twinx()
+        ax2.plot(xs, r2, "s--", color="tab:orange", ms=4)
+        ax2.set_ylim(0, 1.05)
+        ax2.set_ylabel("Recall@2 m (orange)")
     ax.set_xlabel("perturbation: truth distance from window centre (m)")
     ax.set_ylabel("median position error (m)")
     ax.set_title("robustness to the prior's error")
@@ -101,7 +111,10 @@ def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> P
 
 def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,
                    count: int = 4) -> Path | None:
-    chosen = [s for s in scores if s.id in preds and preds[s.id].extra.get("cell_scores")][:count]
+    have = [s for s in scores if s.id in preds and preds[s.id].extra.get("cell_scores")]
+    # show misses beside hits: a page of successes teaches nothing about failure modes
+    misses = [s for s in have if not s.top1][:count // 2]
+    chosen = sorted([s for s in have if s.top1][:count - len(misses)] + misses, key=have.index)
     if not chosen:
         return None
     plt = _pyplot()

@@ -48,7 +48,17 @@ def run(args) -> int:
         write_dataset(data, seed=args.seed, samples=args.samples, level=args.level)
     label, config = resolve(args.preset)
     print(f"evaluating with preset '{label}' ({args.workers} worker(s)) -> {out / 'eval'}")
-    run_ = evaluate(data, out / "eval", config, label=label, workers=args.workers)
+    from tqdm import tqdm
+
+    bar = {}
+    try:
+        run_ = evaluate(data, out / "eval", config, label=label, workers=args.workers,
+                        on_start=lambda todo, done: bar.setdefault(
+                            "b", tqdm(total=todo, unit="sample", desc="localizing", file=sys.stderr)),
+                        on_result=lambda pred: bar["b"].update(1))
+    finally:
+        if "b" in bar:
+            bar["b"].close()
     ds = Dataset(data)
     first = ds.samples[0].id
     bundle = write_bundle(ds, first, Localizer(config), out / "localize",
