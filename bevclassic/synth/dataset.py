@@ -37,7 +37,7 @@ import numpy as np
 
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import MissingExtraError
-from ..geometry import EgoFrame, Pose2D
+from ..geometry import EgoFrame
 from ..protocol import perturbed_window, sample_rng
 from ..raster import CLASSES
 from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context

@@ -434,13 +434,6 @@ def _trace_arterials(rng, nodes, edges, size_m, count):
     return paths
 
 
-def _seg_cross(p, q):
-    """True if polylines p and q (N,2), (M,2) properly intersect (ignoring shared ends)."""
-    from shapely.geometry import LineString
-
-    return LineString(p[3:-3]).intersects(LineString(q[3:-3])) if len(p) > 7 and len(q) > 7 else False
-
-
 def _build_edges(rng, nodes, edges, size_m, style, grid_axes=None):
     """Assign kind/width/lanes/sidewalk/tangents and the centreline of every edge."""
     E = {}
