@@ -87,7 +87,8 @@ class MapStore:
             return self._shared_rel, raster.crop(window)
         crop = rasterize(self.vmap, MapFrame(tuple(window), self.resolution))
         self.n_maps += 1
-        return self.writer.add_map(f"{self.name}_{sample_id}", crop), crop
+        name = sample_id if sample_id.startswith(self.name) else f"{self.name}_{sample_id}"
+        return self.writer.add_map(name, crop), crop
 
     def query(self, pose: Pose2D, frame: EgoFrame) -> BEVRaster:
         """Ground-truth BEV query at ``pose`` (unknown outside the vector map's extent)."""
