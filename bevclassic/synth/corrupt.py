@@ -5,8 +5,9 @@ is what a perfect perception stack would output. :func:`corrupt` turns it into w
 real camera + lidar BEV segmenter outputs, in this order:
 
 1. **Boundary jitter**: every class is warped by one smooth random displacement field
-   (Gaussian-smoothed white noise, standard deviation ``jitter_px`` pixels, smoothness
-   ``jitter_scale_px``), so boundaries wobble coherently.
+   (Gaussian-smoothed white noise, standard deviation ``jitter_px`` pixels at 25 m,
+   growing linearly from 0.4x at the vehicle to 1.6x at 50 m and beyond; smoothness
+   ``jitter_scale_px``), so boundaries wobble coherently and worse far away.
 2. **Erosion / dilation** of the area classes (drivable_area, walkway, carpark_area):
    each by a random radius in ``[-morph_px, +morph_px]`` pixels (negative = erode).
 3. **Dropped markings**: the marking classes (ped_crossing, stop_line, divider) are
@@ -34,7 +35,7 @@ The three built-in levels (``LEVELS``):
 ========================= ========= ================= ==================
 parameter                 clean     noisy             hard
 ========================= ========= ================= ==================
-jitter_px / scale_px      0         1.2 / 6           2.5 / 6
+jitter_px (25 m) / scale  0         1.2 / 6           2.5 / 6
 morph_px                  0         1                 2
 marking_drop              0         0.25              0.45
 marking_piece_m           -         8                 8
@@ -208,11 +209,13 @@ def corrupt(query: BEVRaster, level, rng: np.random.Generator) -> BEVRaster:
     # 1. coherent boundary jitter
     if lv.jitter_px > 0:
         k = int(2 * math.ceil(3 * lv.jitter_scale_px) + 1)
+        # perception gets worse with range: 0.4x at the vehicle, 1x at 25 m, 1.6x at 50 m
+        grow = (0.4 + 1.2 * np.minimum(dist / 50.0, 1.0)).astype(np.float32)
         field = []
         for _ in range(2):
             f = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (k, k), lv.jitter_scale_px)
             f *= lv.jitter_px / max(float(f.std()), 1e-6)
-            field.append(f)
+            field.append(f * grow)
         gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         mx, my = gx + field[0], gy + field[1]
         out = np.stack([cv2.remap(out[i], mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
