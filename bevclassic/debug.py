@@ -188,24 +188,41 @@ def _overlay(window, result: LocalizationResult, truth: Pose2D | None, half_m: f
     return img
 
 
-def _matches_picture(debug: dict, result: LocalizationResult, window) -> np.ndarray | None:
-    """Feature matches as lines from query pixels (left) to map-window pixels (right)."""
+def _matches_picture(alignment, result: LocalizationResult, window) -> np.ndarray | None:
+    """Feature inliers: query keypoints (left) joined to where the fitted transform puts
+    them in the aligned block of the map window (right).
+
+    Uses the feature aligners' ``debug["inlier_pairs"]`` ((N, 4): query x, y in OpenCV
+    pixel-centre coordinates, then the match in the aligner's own canvas) and
+    ``Alignment.transform`` (query continuous pixels -> window continuous pixels).
+    """
     import cv2
 
-    qp, mp = debug.get("query_points"), debug.get("map_points")
-    if qp is None or mp is None or result.query is None:
+    debug = alignment.debug or {}
+    pairs = debug.get("inlier_pairs")
+    if pairs is None or alignment.transform is None or result.query is None or len(pairs) == 0:
         return None
-    qp, mp = np.asarray(qp, float).reshape(-1, 2), np.asarray(mp, float).reshape(-1, 2)
-    inl = np.asarray(debug.get("inlier_mask", np.ones(len(qp), bool)), bool).reshape(-1)
+    q_cont = np.asarray(pairs, float)[:, :2] + 0.5
+    w_h = (np.asarray(alignment.transform, float) @ np.c_[q_cont, np.ones(len(q_cont))].T).T
+    w_pts = w_h[:, :2] / w_h[:, 2:3]
+    block = debug.get("block") or window.bounds
+    try:
+        rs, cs, _ = window.frame.crop_slices(block)
+    except ValueError:
+        rs, cs = slice(0, window.frame.shape[0]), slice(0, window.frame.shape[1])
+    crop = colorize(window.layers[:, rs, cs], window.classes)
+    w_pts = w_pts - np.array([cs.start, rs.start])
     q = colorize(result.query.layers, result.query.classes, result.query.valid)
-    w = colorize(window.layers, window.classes)
-    h = max(q.shape[0], w.shape[0])
-    canvas = np.zeros((h, q.shape[1] + w.shape[1], 3), np.uint8)
+    h = max(q.shape[0], crop.shape[0])
+    canvas = np.zeros((h, q.shape[1] + 8 + crop.shape[1], 3), np.uint8)
     canvas[:q.shape[0], :q.shape[1]] = q
-    canvas[:w.shape[0], q.shape[1]:] = w
-    for i, (a, b) in enumerate(zip(qp, mp)):
-        color = GREEN if i < len(inl) and inl[i] else (120, 60, 60)
-        cv2.line(canvas, (int(a[0]), int(a[1])), (int(b[0] + q.shape[1]), int(b[1])), color, 1, cv2.LINE_AA)
+    canvas[:crop.shape[0], q.shape[1] + 8:] = crop
+    off = q.shape[1] + 8
+    for a, b in zip(q_cont, w_pts):
+        pa, pb = (int(a[0]), int(a[1])), (int(b[0]) + off, int(b[1]))
+        cv2.line(canvas, pa, pb, GREEN, 1, cv2.LINE_AA)
+        cv2.circle(canvas, pa, 2, RED, -1)
+        cv2.circle(canvas, pb, 2, RED, -1)
     return canvas
 
 
@@ -270,7 +287,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
         scalars = {}
         for key, val in (dbg or {}).items():
             arr = val if isinstance(val, np.ndarray) else None
-            if arr is not None and arr.ndim == 2 and min(arr.shape) > 1 and arr.dtype.kind in "fiub":
+            if arr is not None and arr.ndim == 2 and min(arr.shape) > 4 and arr.dtype.kind in "fiub":
                 img = _heat(arr.astype(float))
                 name = f"debug_{stage}_{key}.png"
                 files[f"{stage}.{key}"] = save_rgb(out / name, img).name
@@ -280,9 +297,13 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
                     panels.append(_label(img, f"{stage}: {key}"))
             else:
                 scalars[key] = jsonable(val)
-        m = _matches_picture(dbg or {}, result, window) if stage != "retrieval" else None
-        if m is not None:
-            files[f"{stage}.matches"] = save_rgb(out / f"debug_{stage}_matches.png", m).name
+        if stage != "retrieval":
+            al = next(a.alignment for a in result.aligned if f"align{a.rank + 1}" == stage)
+            m = _matches_picture(al, result, window)
+            if m is not None:
+                files[f"{stage}.matches"] = save_rgb(out / f"debug_{stage}_matches.png", m).name
+                if result.chosen is not None and al is result.alignment:
+                    panels.append(_label(m, f"{stage}: {len(al.debug['inlier_pairs'])} inliers"))
         debug_json[stage] = scalars
 
     err = None

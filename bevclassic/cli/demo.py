@@ -23,6 +23,20 @@ def add_arguments(p):
     p.add_argument("--fresh", action="store_true", help="delete OUT first (default: resume)")
 
 
+def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
+    """True if ``data`` already holds the synthetic dataset these arguments would write."""
+    import json
+
+    try:
+        rec = json.loads((data / "synth.json").read_text(encoding="utf-8"))
+        lv = rec.get("level")
+        name = lv.get("name") if isinstance(lv, dict) else lv
+        return (rec.get("seed") == seed and rec.get("samples") == samples and name == level
+                and (data / "samples.jsonl").is_file())
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def run(args) -> int:
     from ..dataset import Dataset
     from ..debug import write_bundle
@@ -39,7 +53,7 @@ def run(args) -> int:
         shutil.rmtree(out)
     data = out / "data"
     t0 = time.perf_counter()
-    if not (data / "samples.jsonl").is_file() or len(Dataset(data)) != args.samples:
+    if not _same_synth(data, seed=args.seed, samples=args.samples, level=args.level):
         from ..synth import write_dataset
 
         if data.exists():
@@ -47,6 +61,8 @@ def run(args) -> int:
         print(f"generating a synthetic town: {args.samples} samples, level {args.level} -> {data}")
         write_dataset(data, seed=args.seed, samples=args.samples, level=args.level)
     label, config = resolve(args.preset)
+    if (out / "eval").exists():  # the demo re-runs from scratch (a minute); only the data is cached
+        shutil.rmtree(out / "eval")
     print(f"evaluating with preset '{label}' ({args.workers} worker(s)) -> {out / 'eval'}")
     from tqdm import tqdm
 
