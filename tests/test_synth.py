@@ -353,3 +353,27 @@ def test_lidar_sensor_hook_writes_readable_sweeps(tmp_path, town):
     # ego frame: most returns within the lidar range around the vehicle, ground near z = 0
     r = np.hypot(cloud.xyz[:, 0], cloud.xyz[:, 1])
     assert len(cloud.xyz) > 1000 and np.median(r) < 60.0
+
+
+def test_cli_level_file(tmp_path, capsys):
+    import json
+
+    from bevclassic.cli import main
+
+    good = tmp_path / "foggy.json"
+    good.write_text(json.dumps({"base": "noisy", "range_m": 25.0, "occlusion_sectors": [0, 0]}))
+    assert main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--town-size", "500",
+                 "--no-picture", "--level", str(good)]) == 0
+    meta = json.loads((tmp_path / "d" / "synth.json").read_text())
+    assert meta["level"]["name"] == "foggy" and meta["level"]["range_m"] == 25.0
+    ds = Dataset(tmp_path / "d")
+    ego = EgoFrame.square(100.0, 0.5).pixel_centers_ego()
+    for s in ds:
+        q = ds.load_query(s)
+        assert not np.any(q.valid & (np.hypot(ego[..., 0], ego[..., 1]) > 25.0 * 1.09))
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"base": "noisy", "rnage_m": 25.0}))
+    with pytest.raises(SystemExit) as e:
+        main(["synth", "--out", str(tmp_path / "e"), "--level", str(bad)])
+    assert e.value.code == 2
+    assert "rnage_m" in capsys.readouterr().err

@@ -36,12 +36,48 @@ def _seed(text: str) -> int:
     return v
 
 
+def _level(text: str):
+    """A built-in level name, or a JSON file overriding fields of one ("base")."""
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    from ..synth.corrupt import LEVELS, CorruptionLevel
+
+    if text in LEVELS:
+        return text
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a level ({', '.join(LEVELS)}) nor a JSON file")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"{path}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(d, dict):
+        raise argparse.ArgumentTypeError(f"{path}: expected a JSON object of CorruptionLevel fields")
+    base = d.pop("base", "noisy")
+    if base not in LEVELS:
+        raise argparse.ArgumentTypeError(f"{path}: key 'base' must be one of {', '.join(LEVELS)}, got {base!r}")
+    fields = {f.name: f for f in dataclasses.fields(CorruptionLevel)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise argparse.ArgumentTypeError(f"{path}: unknown key(s) {', '.join(unknown)}; known: "
+                                         f"{', '.join(sorted(fields))}")
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    d.setdefault("name", path.stem)
+    try:
+        return dataclasses.replace(LEVELS[base], **d)
+    except (TypeError, ValueError) as e:
+        raise argparse.ArgumentTypeError(f"{path}: {e}") from None
+
+
 def add_arguments(p):
     p.add_argument("--out", required=True, help="dataset folder to write")
     p.add_argument("--seed", type=_seed, default=0, help="town and sample seed (default 0)")
     p.add_argument("--samples", type=_positive_int, default=100, help="number of samples (default 100)")
-    p.add_argument("--level", choices=("clean", "noisy", "hard"), default="noisy",
-                   help="perception corruption of the queries (default noisy)")
+    p.add_argument("--level", type=_level, default="noisy", metavar="LEVEL",
+                   help="perception corruption of the queries: clean, noisy (default), hard, or a JSON "
+                        'file of CorruptionLevel fields, e.g. {"base": "noisy", "marking_drop": 0.5}')
     p.add_argument("--frames", type=_positive_int, default=1,
                    help="frames per sample; K > 1 adds K-1 history frames 5 m apart (default 1)")
     p.add_argument("--style", choices=("organic", "grid"), default="organic",
@@ -91,7 +127,7 @@ def run(args) -> int:
         rgb[built] = (0.35 * rgb[built] + 0.65 * np.array([70, 110, 170])).astype(np.uint8)
         save_rgb(out / "town.png", rgb)
     dt = time.perf_counter() - t0
-    print(f"wrote {summary.samples} samples ({args.level}, {args.frames} frame(s), {args.style} town "
+    print(f"wrote {summary.samples} samples ({summary.level}, {args.frames} frame(s), {args.style} town "
           f"{args.town_size:g} m, {len(town.roads)} roads) to {out} in {dt:.1f} s "
           f"(town {t_town:.1f} s); night {summary.night}, rain {summary.rain}"
           + ("" if args.no_picture else f"; picture {out / 'town.png'}"))
