@@ -377,3 +377,14 @@ def test_cli_level_file(tmp_path, capsys):
         main(["synth", "--out", str(tmp_path / "e"), "--level", str(bad)])
     assert e.value.code == 2
     assert "rnage_m" in capsys.readouterr().err
+
+
+def test_sample_i_does_not_depend_on_the_sample_count(tmp_path, town):
+    write_dataset(tmp_path / "two", seed=8, samples=2, level="hard", frames=2, town=town)
+    write_dataset(tmp_path / "four", seed=8, samples=4, level="hard", frames=2, town=town)
+    two = (tmp_path / "two" / "samples.jsonl").read_text().splitlines()
+    four = (tmp_path / "four" / "samples.jsonl").read_text().splitlines()
+    assert four[:2] == two
+    for rel, data in _files(tmp_path / "two").items():
+        if rel.startswith("queries/"):
+            assert (tmp_path / "four" / rel).read_bytes() == data
