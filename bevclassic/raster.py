@@ -224,10 +224,24 @@ def render_query(map_raster: MapRaster, pose: Pose2D, frame: EgoFrame | None = N
     frame = frame or EgoFrame.square(100.0, map_raster.resolution)
     # query pixel -> map pixel
     map_from_query = pixel_transform(map_raster.frame.pixel_from_world(), pose, frame.pixel_from_ego())
-    query_from_map = np.linalg.inv(map_from_query)
-    layers = warp_layers(map_raster.layers.astype(np.float32), query_from_map, frame.shape,
+    # Only the map pixels under the query's footprint are converted and warped: a city map
+    # is far larger than one query.
+    h, w = frame.shape
+    corners = map_from_query @ np.array([[0, w, w, 0], [0, 0, h, h], [1, 1, 1, 1]], float)
+    mh, mw = map_raster.frame.shape
+    c0 = int(np.clip(np.floor(corners[0].min()) - 2, 0, mw))
+    c1 = int(np.clip(np.ceil(corners[0].max()) + 2, 0, mw))
+    r0 = int(np.clip(np.floor(corners[1].min()) - 2, 0, mh))
+    r1 = int(np.clip(np.ceil(corners[1].max()) + 2, 0, mh))
+    if c1 <= c0 or r1 <= r0:  # the query lies wholly outside the map
+        return BEVRaster(np.zeros((len(map_raster.classes),) + frame.shape, np.float32),
+                         map_raster.classes, frame, np.zeros(frame.shape, bool))
+    crop_from_map = np.array([[1.0, 0.0, -c0], [0.0, 1.0, -r0], [0.0, 0.0, 1.0]])
+    query_from_crop = np.linalg.inv(crop_from_map @ map_from_query)
+    crop = map_raster.layers[:, r0:r1, c0:c1]
+    layers = warp_layers(crop.astype(np.float32), query_from_crop, frame.shape,
                          interpolation=interpolation)
-    inside = warp_layers(np.ones(map_raster.frame.shape, np.float32), query_from_map, frame.shape,
+    inside = warp_layers(np.ones(crop.shape[1:], np.float32), query_from_crop, frame.shape,
                          interpolation="nearest", fill=0.0) > 0.5
     return BEVRaster(np.clip(layers, 0, 1), map_raster.classes, frame, inside)
 

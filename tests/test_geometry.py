@@ -124,3 +124,13 @@ def test_grid_cells_rows_from_north():
         assert g.cell_of(g.cell_center(*rc)) == rc
     with pytest.raises(ValueError, match="outside"):
         g.cell_of((600.0, 10.0))
+
+
+def test_render_query_at_the_map_corner_marks_outside_pixels_unknown():
+    m = _marker_map()
+    ego = EgoFrame.square(100.0, 0.5)
+    q = render_query(m, Pose2D(0.0, 0.0, 0.0), ego)   # south-west corner, facing east
+    # only the forward-left quadrant (rows above centre, columns left of centre) lies on the map
+    assert q.valid[:100, :100].mean() > 0.98 and not q.valid[100:, :].any() and not q.valid[:, 100:].any()
+    far = render_query(m, Pose2D(-500.0, -500.0, 1.0), ego)
+    assert not far.valid.any() and not far.layers.any()
