@@ -24,7 +24,7 @@ import numpy as np
 
 from ..geometry import EgoFrame
 from ..raster import CLASSES, BEVRaster
-from .ground import GroundConfig, GroundModel, cell_percentile, estimate_ground, smoothed
+from .ground import GroundConfig, GroundModel, cell_percentile, estimate_ground, fit_surface, smoothed
 from .io import PointCloud
 from .markings import MarkingConfig, Markings, detect_markings, normalize_intensity
 
@@ -49,8 +49,21 @@ class LidarBEVConfig:
     road_tol_m: float = 0.06
     #: half-width of the vehicle's lane whose returns give the starting road level, metres
     lane_half_width_m: float = 1.0
+    #: marches: the second and later ones measure levels against a surface fitted to the
+    #: road returns of the previous one
+    level_passes: int = 1
+    #: smoothing of that road surface, metres
+    road_surface_sigma_m: float = 3.0
     #: smoothing of the ground surface that the road level is measured against, metres
     level_smooth_m: float = 8.0
+    #: with a curb detection between two returns, this fraction of a curb step is enough
+    curb_hint_factor: float = 0.5
+    #: ... but never less than this (real returns are noisy at the 2-3 cm level), metres
+    curb_hint_min_m: float = 0.06
+    #: re-entering the road from raised ground needs a drop of this many curb steps ...
+    reentry_factor: float = 1.5
+    #: ... landing within this of the vehicle's road level, metres (inf = no check)
+    reentry_tol_m: float = 0.1
     #: how fast the running surface level follows accepted returns (0..1)
     level_rate: float = 0.15
     #: a level change along a ray larger than this (plus drift) is a curb: road <-> raised, metres
@@ -76,7 +89,7 @@ class LidarBEVConfig:
     walkway_min_rise_m: float = 0.04
     walkway_max_rise_m: float = 0.45
     #: where the surface changes in a gap between rings, it changes at most this far from a return
-    max_fill_m: float = 3.0
+    max_fill_m: float = 1.0
     #: two returns on the same surface farther apart than this (along a ray) do not vouch
     #: for the cells between them, metres
     max_gap_m: float = 12.0
@@ -386,15 +399,17 @@ def _march(level: np.ndarray, has_ground: np.ndarray, obst: np.ndarray, curb: np
             # a step smaller than a curb's continues the current surface (and updates its level)
             thr = step0 + min(drift * (i - last) * step, drift_max)
             if curb_at > last:
-                # a curb return between the two bins: half a curb's step is enough
-                thr *= 0.5
+                # a curb return between the two bins: a smaller step is enough
+                thr = max(thr * cfg.curb_hint_factor, cfg.curb_hint_min_m)
             d = lv - lvl
             if d > max_rise or d < -max_rise:
                 new = _NONE
             elif state == _ROAD:
                 new = _RAISED if d > thr else (_ROAD if d >= -thr else _NONE)
             else:  # raised or unlabelled ground: a drop of a curb's height comes down to road
-                new = _ROAD if d < -thr else state
+                # coming back down needs a clear drop that lands near the vehicle's road level
+                back = d < -thr * cfg.reentry_factor and abs(lv - init) <= cfg.reentry_tol_m
+                new = _ROAD if back else state
             if new == state and (i - last) <= max_gap:
                 fill(last + 1, i, state)
                 lvl = (1 - rate) * lvl + rate * lv
@@ -553,7 +568,8 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     hgt = ground.height_above(xyz)
     is_ground = np.abs(hgt) < cfg.ground_tol_m
     # heights above a strongly smoothed ground: slopes gone, curb steps kept
-    hroad = smoothed(ground, cfg.level_smooth_m).height_above(xyz)
+    level_ref = smoothed(ground, cfg.level_smooth_m)
+    hroad = level_ref.height_above(xyz)
 
     curb = _curb_cells(frame, xyz, hgt, cfg)
     flat, inside = _cell_index(frame, xyz[:, :2])
@@ -565,19 +581,35 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     curb |= link_curbs(frame, xyz[rc, :2], rises_ccw[rc], ring_key[rc], max_link_m=cfg.curb_link_m)
 
     H, W = frame.shape
-    road = np.zeros((H, W), bool)
-    walk = np.zeros((H, W), bool)
-    valid = np.zeros((H, W), bool)
-    for s in range(len(origins)):
-        m = sweep == s
-        if not np.any(m):
-            continue
-        pol = polar_labels(xyz[m], hgt[m], hroad[m], curb_pt[m], origins[s, :2], cfg=cfg, curb_cells=curb,
-                           frame=frame)
-        cart = _to_cartesian(frame, pol, origins[s, :2], cfg)
-        road |= cart["road"]
-        walk |= cart["walkway"]
-        valid |= cart["valid"]
+
+    def sweep_passes(level_h):
+        road = np.zeros((H, W), bool)
+        walk = np.zeros((H, W), bool)
+        valid = np.zeros((H, W), bool)
+        for s in range(len(origins)):
+            m = sweep == s
+            if not np.any(m):
+                continue
+            pol = polar_labels(xyz[m], hgt[m], level_h[m], curb_pt[m], origins[s, :2], cfg=cfg,
+                               curb_cells=curb, frame=frame)
+            cart = _to_cartesian(frame, pol, origins[s, :2], cfg)
+            road |= cart["road"]
+            walk |= cart["walkway"]
+            valid |= cart["valid"]
+        return road, walk, valid
+
+    road, walk, valid = sweep_passes(hroad)
+    for _ in range(cfg.level_passes - 1):
+        # refit the level reference to the road returns found so far: the road becomes
+        # ~0 everywhere, raised ground a curb's height up, and the next pass is sharper
+        on_road = np.zeros(len(xyz), bool)
+        on_road[inside] = road.reshape(-1)[flat[inside]]
+        on_road &= np.abs(hgt) < cfg.obstacle_min_m
+        if on_road.sum() < 50:
+            break
+        ref = fit_surface(xyz[on_road], like=level_ref, sigma_m=cfg.road_surface_sigma_m)
+        hroad = ref.height_above(xyz)
+        road, walk, valid = sweep_passes(hroad)
 
     obst_pts = inside & (hgt > cfg.obstacle_min_m) & (hgt < cfg.obstacle_max_m)
     obstacle = (np.bincount(flat[obst_pts], minlength=H * W) >= 1).reshape(H, W)

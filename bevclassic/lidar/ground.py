@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "cell_percentile"]
+__all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "fit_surface", "cell_percentile"]
 
 
 @dataclass
@@ -250,3 +250,28 @@ def smoothed(ground: GroundModel, sigma_m: float) -> GroundModel:
 
     h = gaussian_filter(ground.height.astype(np.float64), sigma_m / ground.cell_m, mode="nearest")
     return GroundModel(h.astype(np.float32), ground.support, ground.cell_m, ground.origin_m, ground.plane)
+
+
+def fit_surface(xyz: np.ndarray, *, like: GroundModel, sigma_m: float = 3.0,
+                percentile: float = 50.0) -> GroundModel:
+    """A smooth surface through ``xyz`` (e.g. the road returns) on the grid of ``like``.
+
+    Per cell the ``percentile`` of z, then normalized Gaussian convolution; cells far
+    from any return take ever wider neighbourhoods, so the surface extends smoothly
+    (and flat-ish) beyond the points.
+    """
+    xyz = np.asarray(xyz, np.float64)
+    n = like.height.shape[0]
+    ci = np.floor((xyz[:, 0] - like.origin_m) / like.cell_m).astype(int)
+    cj = np.floor((xyz[:, 1] - like.origin_m) / like.cell_m).astype(int)
+    ok = (ci >= 0) & (ci < n) & (cj >= 0) & (cj < n)
+    # residuals to ``like`` (a smooth surface): what is extrapolated is the difference, so
+    # far from the points the result falls back to ``like``; it must not follow curbs
+    res = xyz[ok, 2] - like.height_at(xyz[ok, :2])
+    val, cnt = cell_percentile(ci[ok] * n + cj[ok], res, n * n, percentile)
+    val = val.reshape(n, n)
+    have = (cnt.reshape(n, n) >= 2) & np.isfinite(val)
+    if not np.any(have):
+        return like
+    surf = _fill_everywhere(np.where(have, val, 0.0), have, sigma_m / like.cell_m)
+    return GroundModel((like.height + surf).astype(np.float32), have, like.cell_m, like.origin_m, like.plane)

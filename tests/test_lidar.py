@@ -1,0 +1,308 @@
+"""Lidar front end: readers, ground surface, BEV classes on simulated and real sweeps."""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from bevclassic.errors import InputError
+from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
+from bevclassic.lidar import GroundConfig, PointCloud, estimate_ground, lidar_bev, read_point_cloud
+from bevclassic.lidar.accumulate import accumulate
+from bevclassic.lidar.simulate import SimLidarConfig, simulate_sweep, write_sensor_files
+from bevclassic.raster import CLASSES, MapRaster, render_query
+
+from conftest import real_data
+
+FRAME = EgoFrame.square(100.0, 0.5)
+
+
+# --- readers --------------------------------------------------------------------------
+def _cloud(n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-20, 20, (n, 3)).astype(np.float32)
+    return xyz, rng.uniform(0, 255, n).astype(np.float32), rng.integers(0, 32, n)
+
+
+def test_nuscenes_and_kitti_bin_round_trip(tmp_path):
+    xyz, inten, ring = _cloud()
+    nus = tmp_path / "a.pcd.bin"
+    np.c_[xyz, inten, ring].astype("<f4").tofile(nus)
+    c = read_point_cloud(nus)  # format from the name
+    assert np.allclose(c.xyz, xyz) and np.allclose(c.intensity, inten) and np.array_equal(c.ring, ring)
+    kit = tmp_path / "b.bin"
+    np.c_[xyz, inten].astype("<f4").tofile(kit)
+    k = read_point_cloud(kit, "kitti_bin")
+    assert k.ring is None and np.allclose(k.xyz, xyz)
+
+
+def test_wrong_record_size_names_the_file(tmp_path):
+    p = tmp_path / "sweep.bin"
+    np.zeros(4 * 10 + 1, "<f4").tofile(p)  # not a multiple of 4 floats
+    with pytest.raises(InputError, match="not a multiple") as e:
+        read_point_cloud(p, "kitti_bin")
+    assert e.value.file == str(p)
+    with pytest.raises(InputError, match="not a multiple"):
+        read_point_cloud(p, "nuscenes_bin")  # 41 floats is not a multiple of 5 either
+
+
+def test_empty_and_nan_clouds(tmp_path):
+    empty = tmp_path / "empty.pcd.bin"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match="empty") as e:
+        read_point_cloud(empty)
+    assert "empty.pcd.bin" in str(e.value)
+    xyz, inten, _ = _cloud(200)
+    xyz[:30] = np.nan
+    p = tmp_path / "some_nan.npy"
+    np.save(p, np.c_[xyz, inten])
+    c = read_point_cloud(p)
+    assert len(c) == 170 and c.n_dropped == 30
+    xyz[:] = np.nan
+    xyz[:5] = 1.0
+    bad = tmp_path / "all_nan.npy"
+    np.save(bad, xyz)
+    with pytest.raises(InputError, match=r"only 5 of 200 points are finite \(195 rows") as e:
+        read_point_cloud(bad)
+    assert e.value.file == str(bad)
+
+
+def test_bad_shapes_formats_and_missing(tmp_path):
+    p = tmp_path / "flat.npy"
+    np.save(p, np.zeros((100, 2)))
+    with pytest.raises(InputError, match=r"\(N, >=3\)"):
+        read_point_cloud(p)
+    z = tmp_path / "odd.npz"
+    np.savez(z, foo=np.zeros(3))
+    with pytest.raises(InputError, match="xyz"):
+        read_point_cloud(z)
+    with pytest.raises(InputError, match="unknown lidar format"):
+        read_point_cloud(p, "las")
+    with pytest.raises(InputError, match="not found"):
+        read_point_cloud(tmp_path / "nope.bin")
+
+
+def test_npz_av2_keys_and_transform(tmp_path):
+    xyz, inten, ring = _cloud()
+    p = tmp_path / "sweep.npz"
+    np.savez(p, xyz=xyz, intensity=inten.astype(np.uint8), laser_number=ring.astype(np.uint8))
+    T = np.eye(4)
+    T[:3, 3] = (1.0, -2.0, 1.8)
+    c = read_point_cloud(p, T=T)
+    assert np.allclose(c.xyz, xyz + T[:3, 3], atol=1e-4)
+    assert np.array_equal(c.ring, ring) and np.allclose(c.origins, [[1.0, -2.0, 1.8]])
+
+
+def test_ply_with_open3d(tmp_path):
+    o3d = pytest.importorskip("open3d")
+    xyz, _, _ = _cloud()
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+    p = tmp_path / "c.ply"
+    o3d.io.write_point_cloud(str(p), pcd)
+    assert np.allclose(read_point_cloud(p).xyz, xyz, atol=1e-5)
+
+
+# --- ground ---------------------------------------------------------------------------
+def test_ground_follows_slope_and_camber():
+    rng = np.random.default_rng(3)
+    n = 40000
+    r = np.sqrt(rng.uniform(4, 45 ** 2, n))
+    a = rng.uniform(-np.pi, np.pi, n)
+    x, y = r * np.cos(a), r * np.sin(a)
+
+    def true_z(x, y):  # 6 % climb, 2.5 % camber to both sides, a crest
+        return 0.06 * x - 0.025 * np.abs(y) - 0.0006 * x ** 2
+
+    z = true_z(x, y) + rng.normal(0, 0.02, n)
+    # parked cars and a wall: returns well above the ground must not lift it
+    box = (rng.uniform(8, 14, 4000), rng.uniform(3, 5, 4000))
+    zb = true_z(*box) + rng.uniform(0.3, 1.6, 4000)
+    xyz = np.c_[np.r_[x, box[0]], np.r_[y, box[1]], np.r_[z, zb]]
+    g = estimate_ground(xyz, config=GroundConfig())
+    gx, gy = np.meshgrid(np.arange(-35, 36, 5.0), np.arange(-35, 36, 5.0))
+    pts = np.c_[gx.ravel(), gy.ravel()]
+    err = g.height_at(pts) - true_z(pts[:, 0], pts[:, 1])
+    assert np.percentile(np.abs(err), 90) < 0.06, err
+    # a single plane cannot do this (the crest and camber are ~0.5 m off a plane here)
+    a_, b_, c_, d_ = g.plane
+    plane_err = -(a_ * pts[:, 0] + b_ * pts[:, 1] + d_) / c_ - true_z(pts[:, 0], pts[:, 1])
+    assert np.percentile(np.abs(plane_err), 90) > 0.2
+
+
+# --- simulated street -----------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class _Street:
+    """A hand-made straight street (east-west): road |y| < 5 m with a dashed centre line,
+    sidewalks 5-8 m at +0.15 m, verge beyond at +0.12 m, buildings from 12 m, two parked cars."""
+
+    map: MapRaster
+    ground_height: np.ndarray
+    obstacle_height: np.ndarray
+    paint: np.ndarray
+    frame: MapFrame
+
+
+def _street(slope=0.0) -> _Street:
+    frame = MapFrame((-100.0, -100.0, 100.0, 100.0), 0.5)
+    H, W = frame.shape
+    c = frame.pixel_center(*np.meshgrid(np.arange(H), np.arange(W), indexing="ij"))
+    x, y = c[..., 0], c[..., 1]
+    road = np.abs(y) < 5
+    walk = (np.abs(y) >= 5) & (np.abs(y) < 8)
+    ground = np.where(road, 0.0, np.where(walk, 0.15, 0.12)) + slope * x
+    obst = np.where(np.abs(y) >= 12, 8.0, 0.0)
+    obst[(x > 10) & (x < 14.5) & (y > 3.2) & (y < 4.9)] = 1.5
+    obst[(x > -25) & (x < -20.5) & (y < -3.2) & (y > -4.9)] = 1.5
+    paint = (np.abs(y) < 0.2) & ((x % 9.0) < 3.0)
+    layers = np.zeros((len(CLASSES),) + frame.shape, bool)
+    layers[CLASSES.index("drivable_area")] = road
+    layers[CLASSES.index("walkway")] = walk
+    layers[CLASSES.index("divider")] = paint
+    return _Street(MapRaster(layers, CLASSES, frame), ground.astype(np.float32), obst.astype(np.float32),
+                   paint, frame)
+
+
+def _iou_valid(bev, gt, cls):
+    p, g, v = bev.layer(cls) >= 0.5, gt.layer(cls) >= 0.5, bev.valid & gt.valid
+    return (p & g & v).sum() / max(((p | g) & v).sum(), 1)
+
+
+@pytest.mark.parametrize("slope", [0.0, 0.05])
+def test_simulated_street_drivable_and_walkway(slope):
+    town = _street(slope)
+    pose = Pose2D(0.0, -2.0, 0.05)  # right lane, slightly skewed
+    cloud = simulate_sweep(town, pose, rng=np.random.default_rng(0))
+    assert cloud.ring is not None and cloud.intensity is not None and len(cloud) > 10000
+    out = lidar_bev(cloud, frame=FRAME)
+    gt = render_query(town.map, pose, FRAME)
+    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.85
+    assert _iou_valid(out.raster, gt, "walkway") >= 0.4
+    # the observed area is the street, not the blocks behind the buildings
+    behind = np.abs(FRAME.pixel_centers_ego()[..., 1]) > 16
+    assert out.raster.valid[behind].mean() < 0.05
+    # obstacles (buildings, the two parked cars) are found where they are
+    assert out.obstacle.sum() > 50
+
+
+def test_simulated_rain_degrades_gracefully():
+    town = _street()
+    pose = Pose2D(0.0, -2.0, 0.0)
+    dry = simulate_sweep(town, pose, rng=np.random.default_rng(1))
+    wet = simulate_sweep(town, pose, rain=True, rng=np.random.default_rng(1))
+    assert len(wet) < 0.85 * len(dry)
+    gt = render_query(town.map, pose, FRAME)
+    assert _iou_valid(lidar_bev(wet, frame=FRAME).raster, gt, "drivable_area") >= 0.75
+
+
+def test_accumulation_moves_earlier_sweeps_into_the_current_frame():
+    town = _street()
+    now = Pose2D(0.0, -2.0, 0.0)
+    before = Pose2D(-6.0, -2.0, 0.0)
+    c_now = simulate_sweep(town, now, rng=np.random.default_rng(2))
+    c_before = simulate_sweep(town, before, rng=np.random.default_rng(3))
+    rel = now.inverse() @ before
+    acc = accumulate([(c_now, Pose2D.identity()), (c_before, rel)])
+    assert len(acc) == len(c_now) + len(c_before)
+    assert np.allclose(acc.origins[1, :2], [-6.0, 0.0])
+    # the same wall (world y = +12 m, ego y = +14 m) seen from both sweeps lands at the same place
+    wall = lambda c: np.median(c.xyz[(c.xyz[:, 1] > 13) & (c.xyz[:, 1] < 15) & (c.xyz[:, 2] > 2), 1])
+    assert abs(wall(acc.subset(acc.sweep == 1)) - wall(c_now)) < 0.3
+    one = lidar_bev(c_now, frame=FRAME).raster
+    two = lidar_bev(acc, frame=FRAME).raster
+    assert two.valid.sum() > one.valid.sum()
+    gt = render_query(town.map, now, FRAME)
+    assert _iou_valid(two, gt, "drivable_area") >= 0.85
+
+
+def test_segmenter_reads_written_sensor_files(tmp_path):
+    from bevclassic.registry import create
+    from bevclassic.stages import SensorInput
+
+    town = _street()
+    now, before = Pose2D(0.0, -2.0, 0.0), Pose2D(-5.0, -2.0, 0.0)
+    rng = np.random.default_rng(4)
+    rec = write_sensor_files(tmp_path, "s0", simulate_sweep(town, now, rng=rng),
+                             history=[(simulate_sweep(town, before, rng=rng), now.inverse() @ before)])
+    assert rec["lidar_format"] == "npy" and (tmp_path / rec["lidar"]).is_file()
+    seg = create("segmenter", "lidar", {"max_history": 1})
+    bev = seg.segment(SensorInput(rec, {}, tmp_path))
+    gt = render_query(town.map, now, FRAME)
+    assert bev.classes == CLASSES and _iou_valid(bev, gt, "drivable_area") >= 0.85
+    bad = dict(rec, lidar_history=[{"lidar": rec["lidar"]}])
+    with pytest.raises(InputError, match="rel_pose"):
+        seg.segment(SensorInput(bad, {}, tmp_path))
+
+
+def test_simulated_town_iou():
+    synth = pytest.importorskip("bevclassic.synth")
+    from bevclassic.synth.poses import sample_drive_pose
+
+    town = synth.make_town(5, size_m=400.0)
+    rng = np.random.default_rng(0)
+    ious = []
+    for _ in range(4):
+        pose = sample_drive_pose(town, rng)
+        bev = lidar_bev(simulate_sweep(town, pose, rng=rng), frame=FRAME).raster
+        ious.append(_iou_valid(bev, render_query(town.map, pose, FRAME), "drivable_area"))
+    # measured ~0.65-0.7 pooled on organic towns (eval/results/lidar.md); a regression guard
+    assert np.mean(ious) >= 0.5, ious
+
+
+# --- CLI ------------------------------------------------------------------------------
+def test_bev_command_writes_rasters_and_pictures(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    town = _street()
+    cloud = simulate_sweep(town, Pose2D(0.0, -2.0, 0.0), rng=np.random.default_rng(5))
+    rec = write_sensor_files(tmp_path, "street", cloud)
+    out = tmp_path / "out"
+    assert main(["bev", str(tmp_path / rec["lidar"]), "--out", str(out)]) == 0
+    for f in ("bev.png", "bev_valid.png", "bev_color.png", "stats_count.png", "stats_min_height.png",
+              "stats_intensity.png", "bev.json"):
+        assert (out / f).is_file(), f
+    summary = json.loads((out / "bev.json").read_text())
+    assert summary["area_m2"]["drivable_area"] > 500
+    assert main(["bev", str(tmp_path / "missing.bin"), "--out", str(out)]) == 1
+    assert "missing.bin" in capsys.readouterr().err
+
+
+# --- real sweeps ----------------------------------------------------------------------
+def test_av2_real_sweep_drivable_iou_does_not_regress():
+    av2 = real_data("av2-pit-7fab2350")
+    from bevclassic.vector.io import read_vector_map
+    from bevclassic.vector.rasterize import render_vector_query
+
+    poses = json.loads((av2 / "derived" / "sweep_poses.json").read_text())["sweeps"]
+    ts = "315966265259836000"
+    pose = Pose2D(poses[ts]["x"], poses[ts]["y"], math.radians(poses[ts]["yaw_deg"]))
+    out = lidar_bev(read_point_cloud(av2 / "derived" / f"{ts}.npz"), frame=FRAME)
+    gt = render_vector_query(read_vector_map(next((av2 / "map").glob("log_map_archive_*.json"))), pose, FRAME)
+    p, g = out.raster.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5
+    # measured 0.74 (valid) / 0.38 (full) / precision 0.97; prototype: 0.17
+    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.68
+    assert (p & g).sum() / max((p | g).sum(), 1) >= 0.33
+    assert (p & g).sum() / p.sum() >= 0.9
+    # ground labels shipped with this sweep: our ground returns agree with them
+    lab = np.load(av2 / "derived" / f"{ts}.npz")["is_ground"]
+    h = out.ground.height_above(read_point_cloud(av2 / "derived" / f"{ts}.npz").xyz)
+    ours = np.abs(h) < 0.2
+    assert (ours & lab).sum() / ours.sum() >= 0.95 and (ours & lab).sum() / lab.sum() >= 0.85
+
+
+def test_nuscenes_keyframe_drivable_iou_does_not_regress():
+    nus = real_data("nuscenes-onenorth-0061")
+    from bevclassic.vector.io import read_vector_map
+    from bevclassic.vector.rasterize import render_vector_query
+
+    calib = json.loads((nus / "sample" / "calib_pose.json").read_text())
+    cloud = read_point_cloud(nus / "sample" / calib["lidar"]["file"], "nuscenes_bin",
+                             T=np.asarray(calib["lidar"]["lidar2ego"]))
+    out = lidar_bev(cloud, frame=FRAME)
+    pose = Pose2D.from_matrix(np.asarray(calib["ego2global"]))
+    vmap = read_vector_map(nus / "maps" / "onenorth_drivable_area.json", "geojson", default_class="drivable_area")
+    gt = render_vector_query(vmap, pose, FRAME)
+    # measured 0.73 (valid), precision 0.86
+    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.65
