@@ -191,7 +191,37 @@ def real_keyframe(lines: list[str]) -> None:
 CONTEXTS = {"day": (False, False), "night": (True, False), "rain": (False, True)}
 
 
-def simulated(lines: list[str], *, poses: int, town_seed: int) -> None:
+def _localize_all(records, town, poses, *, seed: int) -> dict:
+    """R@1m / R@2m per context and BEV source with the default localizer on each BEV."""
+    from bevclassic.grid import SearchGrid
+    from bevclassic.localizer import Localizer
+    from bevclassic.protocol import perturbed_window
+
+    loc = Localizer({"segmenter": {"name": "query"}})
+    rng = np.random.default_rng(seed + 99)
+    errors: dict = {}
+    cpu = []
+    for k, pose in enumerate(poses):
+        wb = perturbed_window(pose.xy, rng, map_bounds=town.frame.bounds)
+        window = town.map.crop(wb)
+        grid = SearchGrid(window.frame.bounds, 10)
+        index = loc.prepare(window, grid)
+        for rec in records:
+            if rec["pose"] != k:
+                continue
+            for name in ("lidar", "camera", "fused"):
+                t0 = time.process_time()
+                res = loc.localize(SensorInput(sensors={}, context={}, query=rec[name]), window, grid,
+                                   index=index)
+                cpu.append(time.process_time() - t0)
+                err = pose.distance(res.pose) if res.ok and res.pose is not None else float("inf")
+                errors.setdefault((rec["ctx"], name), []).append(err)
+    return {"errors": errors, "cpu": cpu}
+
+
+def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool) -> None:
+    import cv2
+
     from bevclassic.camera.simulate import simulate_cameras, write_camera_files
     from bevclassic.lidar import simulate_sweep
     from bevclassic.segmentation.camera import CameraSegmenter
@@ -203,9 +233,8 @@ def simulated(lines: list[str], *, poses: int, town_seed: int) -> None:
     frame = EgoFrame.square(100.0, 0.5)
     fusion = FusionSegmenter(FusionSegmenter.Config())
     camera = CameraSegmenter(CameraSegmenter.Config())
-    stats: dict = {}
     pose_list = [sample_drive_pose(town, rng) for _ in range(poses)]
-    pics = {}
+    records, pics = [], {}
     t_all = time.process_time()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -223,35 +252,56 @@ def simulated(lines: list[str], *, poses: int, town_seed: int) -> None:
                                      context={"night": night, "rain": rain}, root=root)
                 out = fusion.run(inputs)
                 cam = camera.run(inputs)
-                region = out.bev.valid & gt.valid
-                for name, b in (("lidar", out.lidar), ("camera", cam.bev), ("fused", out.bev)):
-                    for c in EVAL_CLASSES:
-                        p = (b.layer(c) >= 0.5) & b.valid
-                        g = gt.layer(c) >= 0.5
-                        s = stats.setdefault((ctx, name, c), [0, 0])
-                        s[0] += int(np.sum(p & g & region))
-                        s[1] += int(np.sum((p | g) & region))
+                records.append({"pose": k, "ctx": ctx, "lidar": out.lidar, "camera": cam.bev, "fused": out.bev,
+                                "gt": gt})
                 if k == 0:
                     pics[ctx] = (shots, out, cam, gt)
-    t_all = time.process_time() - t_all
+    t_sim = time.process_time() - t_all
     lines += ["## Simulated town (lidar + six cameras, same poses in every context)", "",
               f"Town seed {town_seed} (500 m, organic), {poses} drive poses x 3 contexts. IoU per class",
               "(evidence >= 0.5), pooled over the poses (sum of intersections / sum of unions), judged",
               "on the pixels the fused BEV observed (a sensor's unobserved pixels count as 'absent', so",
-              "the camera's 35 m range costs it recall).", ""]
+              "the camera's 35 m range costs it recall). 'camera' is the camera-only segmenter (no",
+              "lidar masking or seed); the fused BEV uses the lidar-masked, lidar-seeded camera.", ""]
     head = "| context | BEV | " + " | ".join(EVAL_CLASSES) + " | mean |"
     lines += [head, "|" + "---|" * (len(EVAL_CLASSES) + 3)]
     for ctx in CONTEXTS:
         for name in ("lidar", "camera", "fused"):
-            vals = [stats[(ctx, name, c)][0] / max(1, stats[(ctx, name, c)][1]) for c in EVAL_CLASSES]
-            lines.append(f"| {ctx} | {name} | " + " | ".join(f"{v:.3f}" for v in vals) + f" | {np.mean(vals):.3f} |")
-    lines += ["", f"CPU time for the whole simulated part: {t_all:.0f} s (simulation included).", ""]
-    import cv2
-
+            vals = []
+            for c in EVAL_CLASSES:
+                inter = union = 0
+                for r in records:
+                    if r["ctx"] != ctx:
+                        continue
+                    region = r["fused"].valid & r["gt"].valid
+                    p = (r[name].layer(c) >= 0.5) & r[name].valid
+                    g = r["gt"].layer(c) >= 0.5
+                    inter += int(np.sum(p & g & region))
+                    union += int(np.sum((p | g) & region))
+                vals.append(inter / union if union else float("nan"))
+            lines.append(f"| {ctx} | {name} | " + " | ".join(f"{v:.3f}" for v in vals)
+                         + f" | {np.nanmean(vals):.3f} |")
+    lines += ["", f"CPU time: {t_sim:.0f} s for simulation + segmentation of the {3 * poses} samples.", ""]
+    if localize:
+        t0 = time.process_time()
+        L = _localize_all(records, town, pose_list, seed=town_seed)
+        lines += ["### Localization from the raw simulated sensors", "",
+                  "Default localizer (pyramid retrieval + correlation alignment, 1 frame) on each BEV, in a",
+                  "500 m window drawn by the paper's rule (offset up to +-200 m), heading unknown. A",
+                  "declined or failed estimate is a miss.", "",
+                  "| context | BEV | n | R@1m | R@2m | R@5m |", "|---|---|---:|---:|---:|---:|"]
+        for ctx in list(CONTEXTS) + ["overall"]:
+            for name in ("lidar", "camera", "fused"):
+                errs = [e for (c, n), v in L["errors"].items() for e in v
+                        if n == name and (c == ctx or ctx == "overall")]
+                e = np.array(errs)
+                lines.append(f"| {ctx} | {name} | {len(e)} | {np.mean(e <= 1):.3f} | {np.mean(e <= 2):.3f} "
+                             f"| {np.mean(e <= 5):.3f} |")
+        lines += ["", f"Localizer CPU per query: median {1e3 * np.median(L['cpu']):.0f} ms (process_time, "
+                  f"one core); whole localization part {time.process_time() - t0:.0f} s.", ""]
     rows = []
     for ctx, (shots, out, cam, gt) in pics.items():
-        ims = [_small(s.image, 160) for s in shots]
-        rows.append(np.hstack(ims))
+        rows.append(np.hstack([_small(s.image, 160) for s in shots]))
     save_rgb(PICS / "sim_cameras_day_night_rain.png", np.vstack(rows))
     rows = []
     for ctx, (shots, out, cam, gt) in pics.items():
@@ -261,7 +311,8 @@ def simulated(lines: list[str], *, poses: int, town_seed: int) -> None:
                                      for b in (cam.bev, out.lidar, out.bev, gt)]))
     save_rgb(PICS / "sim_mosaic_camera_lidar_fused_truth.png", np.vstack(rows))
     lines += ["Pictures: `eval/camera/sim_cameras_day_night_rain.png` (the six cameras per context),",
-              "`eval/camera/sim_mosaic_camera_lidar_fused_truth.png` (mosaic | camera | lidar | fused | truth).", ""]
+              "`eval/camera/sim_mosaic_camera_lidar_fused_truth.png` (lidar-masked mosaic | camera only |",
+              "lidar | fused | truth), first pose.", ""]
 
 
 def main(argv=None) -> int:
@@ -269,6 +320,7 @@ def main(argv=None) -> int:
     ap.add_argument("--poses", type=int, default=6)
     ap.add_argument("--town-seed", type=int, default=3)
     ap.add_argument("--skip-sim", action="store_true")
+    ap.add_argument("--no-localize", action="store_true", help="skip the localization table")
     ap.add_argument("--out", default=str(REPO / "eval" / "results" / "camera.md"))
     args = ap.parse_args(argv)
     cmd = "  .venv/bin/python eval/bench_camera.py " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -276,7 +328,7 @@ def main(argv=None) -> int:
              "Reproduce:", "", "```", cmd.rstrip(), "```", ""]
     real_keyframe(lines)
     if not args.skip_sim:
-        simulated(lines, poses=args.poses, town_seed=args.town_seed)
+        simulated(lines, poses=args.poses, town_seed=args.town_seed, localize=not args.no_localize)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))

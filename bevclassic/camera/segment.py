@@ -48,6 +48,8 @@ class SegmentConfig:
     yellow_min_b, yellow_tophat_min : yellow paint: b* above this and b* top-hat above that.
     min_marking_area_m2 : smaller components are noise.
     stripe_* : crosswalk stripe size limits; ``crossing_min_stripes`` per group.
+    crossing_patch_min_width_m, crossing_patch_fill : a paint component at least this wide
+        whose area fills this share of its rectangle is a crossing whose stripes merged.
     stop_min_length_m, stop_min_width_m, stop_max_angle_deg : stop line: a bar across
         the ego heading (angle measured from the ego y axis).
     divider_min_length_m : elongated components at least this long are dividers.
@@ -80,6 +82,8 @@ class SegmentConfig:
     stripe_max_width_m: float = 1.2
     crossing_min_stripes: int = 3
     crossing_link_m: float = 1.5
+    crossing_patch_min_width_m: float = 1.5
+    crossing_patch_fill: float = 0.45
     stop_min_length_m: float = 2.0
     stop_max_length_m: float = 9.0
     stop_min_width_m: float = 0.25
@@ -88,8 +92,8 @@ class SegmentConfig:
     divider_min_elongation: float = 3.0
     road_seed_box_m: tuple[float, float, float] = (4.0, 10.0, 1.2)
     road_k: tuple[float, float, float] = (3.5, 4.0, 4.0)
-    road_floor: tuple[float, float, float] = (7.0, 4.0, 4.0)
-    road_texture_max: float = 9.0
+    road_floor: tuple[float, float, float] = (8.0, 4.0, 4.0)
+    road_texture_max: float = 12.0
     road_mode_halfwidth: float = 8.0
     road_min_area_m2: float = 40.0
     road_close_m: float = 1.0
@@ -278,6 +282,14 @@ def classify_markings(marking: np.ndarray, frame: EgoFrame, *,
                 canvas = np.zeros((h, w), np.uint8)
                 cv2.fillConvexPoly(canvas, hull, 1)
                 out["ped_crossing"] |= canvas.astype(bool)
+    # zebra stripes blurred together by the IPM (far away, low resolution): a wide paint patch
+    area = stats[:, cv2.CC_STAT_AREA] * res * res
+    patch = (~crossing & (width >= config.crossing_patch_min_width_m)
+             & (area >= config.crossing_patch_fill * length * width))
+    patch[0] = False
+    if np.any(patch):
+        crossing |= patch
+        out["ped_crossing"] |= patch[lab_img]
     stop = (~crossing & across & (length >= config.stop_min_length_m) & (length <= config.stop_max_length_m)
             & (width >= config.stop_min_width_m))
     stop[0] = False
@@ -344,7 +356,8 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
     win = max(3, int(round(1.0 / res)) | 1)
     mean = cv2.blur(L, (win, win))
     std = np.sqrt(np.maximum(cv2.blur(L * L, (win, win)) - mean * mean, 0))
-    cand = (close & (std <= config.road_texture_max)) & valid
+    # paint on the road is road (it is bright, so the colour model rejects it)
+    cand = ((close & (std <= config.road_texture_max)) | marking) & valid
     cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, _disk(round(0.5 / res)))
     cand = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, _disk(round(config.road_close_m / res)))
     n, lab_img = cv2.connectedComponents(cand, connectivity=8)

@@ -18,13 +18,19 @@ Default table (why):
 ======== ================================ ====================================
 context  lidar                            camera
 ======== ================================ ====================================
-day      geometry classes 1.0; paint from markings 1.0, road 0.6 (colour leaks
+day      geometry classes 1.0; paint from markings 0.5, road 0.6 (colour leaks
          intensity 0.5                    onto sidewalks); no walkway/carpark
-night    as day                           markings 0.3, road 0.2 (only the
+night    as day                           markings 0.2, road 0.1 (only the
                                           headlight cone is lit; noise)
-rain     geometry 1.0; paint 0.15 (wet    markings 0.7, road 0.5 (haze, glare)
+rain     geometry 1.0; paint 0.15 (wet    markings 0.5, road 0.5 (haze, glare)
          road: damped, dropped returns)
 ======== ================================ ====================================
+
+Equal lidar and camera marking weights by day make a painted class the union of
+the two sensors' confident detections (one sensor at 1, the other at 0 gives
+exactly 0.5, the raster threshold); the paint classes are thin and each sensor
+misses different parts of them, so recall wins over a veto. Measured with
+``eval/bench_camera.py`` (``eval/results/camera.md``).
 
 Change any entry by name, e.g. ``--set segmenter.night.camera.divider=0.5``.
 """
@@ -84,7 +90,7 @@ class SensorWeights:
     """The weight table of one context."""
 
     lidar: ClassWeights = field(default_factory=lambda: _lidar(0.5))
-    camera: ClassWeights = field(default_factory=lambda: _camera(0.6, 1.0))
+    camera: ClassWeights = field(default_factory=lambda: _camera(0.6, 0.5))
 
 
 def context_name(context: dict | None) -> str:
@@ -165,11 +171,11 @@ class FusionSegmenter:
 
         day: SensorWeights = field(default_factory=SensorWeights)
         night: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.5), camera=_camera(0.2, 0.3)))
+            lidar=_lidar(0.5), camera=_camera(0.1, 0.2)))
         rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.15), camera=_camera(0.5, 0.7)))
+            lidar=_lidar(0.15), camera=_camera(0.5, 0.5)))
         night_rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.15), camera=_camera(0.2, 0.3)))
+            lidar=_lidar(0.15), camera=_camera(0.1, 0.2)))
         lidar: dict[str, Any] = field(default_factory=dict)
         camera: CameraSegmenter.Config = field(default_factory=CameraSegmenter.Config)
         occupancy_mask: bool = True
