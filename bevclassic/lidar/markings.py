@@ -33,12 +33,19 @@ class MarkingConfig:
     paint_sigma: float = 3.0
     #: ... and at least this many times the median intensity
     paint_ratio: float = 1.6
+    #: paint is searched this far (pixels) around the road found by the geometry, which
+    #: misses some road (markings are on the road, not on sidewalks far from it)
+    road_margin_px: int = 2
     #: a cell is paint when this fraction of its ground returns are paint
     cell_fraction: float = 0.34
     #: dense-paint window (pixels) and density for crossings
     crossing_window_px: int = 7
     crossing_density: float = 0.3
     crossing_min_px: int = 25
+    #: a crossing holds at least this many separate paint blobs, and paint covers at most
+    #: this fraction of it (stripes and gaps; a solid patch is an arrow or a stop bar)
+    crossing_min_stripes: int = 2
+    crossing_max_fill: float = 0.75
     #: Hough segments: votes, minimum length (px), largest gap bridged (px)
     hough_votes: int = 6
     divider_min_px: int = 8
@@ -109,7 +116,8 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
     H, W = frame.shape
     with np.errstate(invalid="ignore"):
         paint_pts = np.nan_to_num(stats.paint_score, nan=0.0) >= cfg.paint_sigma
-    near_road = cv2.dilate(road.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    k = 2 * cfg.road_margin_px + 1
+    near_road = cv2.dilate(road.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
     paint = paint_pts & near_road
     empty = np.zeros((H, W), bool)
     if paint.sum() < 3:
@@ -121,10 +129,17 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
     dense = (density >= cfg.crossing_density * np.maximum(ground_seen, 0.3)) & (density > 0.12)
     n_lab, lab, st, _ = cv2.connectedComponentsWithStats(dense.astype(np.uint8), connectivity=8)
     crossing = np.zeros((H, W), bool)
+    _, paint_lab = cv2.connectedComponents(paint.astype(np.uint8), connectivity=8)
     for i in range(1, n_lab):
         w, h, area = st[i, cv2.CC_STAT_WIDTH], st[i, cv2.CC_STAT_HEIGHT], st[i, cv2.CC_STAT_AREA]
-        if area >= cfg.crossing_min_px and min(w, h) >= 5:
-            crossing |= lab == i
+        if area < cfg.crossing_min_px or min(w, h) < 5:
+            continue
+        region = lab == i
+        # stripes: several separate paint blobs with gaps between them, not one solid patch
+        pieces = len(np.unique(paint_lab[region & paint]))
+        fill = (paint & region).sum() / area
+        if pieces >= cfg.crossing_min_stripes and fill <= cfg.crossing_max_fill:
+            crossing |= region
     crossing &= near_road
 
     rest = (paint & ~crossing).astype(np.uint8) * 255
