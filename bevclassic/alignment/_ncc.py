@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft as sfft
 
-__all__ = ["MapSpectrum", "masked_ncc", "parabolic_offset", "subpixel_peak"]
+__all__ = ["MapSpectrum", "masked_ncc", "masked_ncc_local", "parabolic_offset", "subpixel_peak"]
 
 # below this map variance a placement sees a (nearly) constant map: no evidence
 _MIN_VAR_FRACTION = 1e-3
@@ -47,6 +47,7 @@ class MapSpectrum:
         padded[c, :h, :w] = (layers * layers).sum(axis=0)
         f = sfft.rfft2(padded, workers=1)
         self.f_layers, self.f_sq = f[:c], f[c]
+        self.layers = layers
 
 
 def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> np.ndarray:
@@ -111,3 +112,38 @@ def subpixel_peak(surface: np.ndarray, row: int, col: int) -> tuple[float, float
     if 0 < col < w - 1:
         dc = parabolic_offset(surface[row, col - 1], surface[row, col], surface[row, col + 1])
     return row + dr, col + dc
+
+
+def masked_ncc_local(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray,
+                     centre: tuple[int, int]) -> np.ndarray:
+    """Like :func:`masked_ncc`, with the map's variance taken at one placement only.
+
+    For a small search window around ``centre`` (row, col of the output) the map
+    variance under the mask changes little, while the numerator carries the peak;
+    this needs one FFT per class and one inverse FFT instead of ``2 C + 3``.
+    """
+    k = templates.shape[0]
+    c = templates.shape[1]
+    oh, ow = spec.out_shape
+    th, tw = spec.template_shape
+    n = masks.reshape(k, -1).sum(axis=1)
+    n_safe = np.maximum(n, 1.0)
+    means = (templates * masks[:, None]).sum(axis=(2, 3)) / n_safe[:, None]
+    qz = (templates - means[:, :, None, None]) * masks[:, None]
+    q_energy = (qz * qz).sum(axis=(1, 2, 3))
+    padded = np.zeros((k, c) + spec.fft_shape, np.float32)
+    padded[:, :, :th, :tw] = qz
+    fq = sfft.rfft2(padded, workers=1)
+    num = sfft.irfft2((np.conj(fq) * spec.f_layers[None]).sum(axis=1), s=spec.fft_shape,
+                      workers=1)[:, :oh, :ow]
+    r0 = int(np.clip(centre[0], 0, oh - 1))
+    c0 = int(np.clip(centre[1], 0, ow - 1))
+    patch = spec.layers[:, r0:r0 + th, c0:c0 + tw]  # (C, th, tw)
+    s1 = np.einsum("chw,khw->kc", patch, masks)
+    s2 = np.einsum("chw,khw->k", patch * patch, masks)
+    var = s2 - (s1 * s1).sum(axis=1) / n_safe
+    floor = _MIN_VAR_FRACTION * n_safe
+    den = np.sqrt(np.maximum(q_energy, 1e-12)) * np.sqrt(np.maximum(var, floor))
+    out = np.where((var > floor)[:, None, None], num / den[:, None, None], 0.0)
+    out[n < 1] = 0.0
+    return np.clip(out, -1.0, 1.0).astype(np.float32)

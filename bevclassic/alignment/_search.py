@@ -24,8 +24,8 @@ from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
-           "rotated_canvas_frame", "rotate_query", "area_resize", "query_to_window_transform",
-           "common_classes"]
+           "rotated_canvas_frame", "valid_radius_m", "rotate_query", "area_resize", "query_to_window_transform",
+           "common_classes", "TransformCheck", "pose_from_transform"]
 
 
 @dataclass(frozen=True)
@@ -168,15 +168,31 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
     return layers.astype(np.float32), known > 0.5, frame
 
 
-def rotated_canvas_frame(qframe: EgoFrame) -> MapFrame:
+def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
+    """Largest distance from the ego origin to the far corner of a valid pixel, metres."""
+    if not np.any(valid > 0):
+        return 0.0
+    h, w = qframe.shape
+    r = qframe.resolution
+    rows, cols = np.nonzero(valid > 0)
+    # far corner of each pixel from the ego origin at (w/2, h/2)
+    du = np.maximum(np.abs(cols - w / 2), np.abs(cols + 1 - w / 2))
+    dv = np.maximum(np.abs(rows - h / 2), np.abs(rows + 1 - h / 2))
+    return float(np.sqrt(du * du + dv * dv).max() * r)
+
+
+def rotated_canvas_frame(qframe: EgoFrame, radius_m: float | None = None) -> MapFrame:
     """A north-up canvas centred on the ego that holds the query at any heading.
 
+    ``radius_m`` bounds the observed part of the query (default: the whole query
+    canvas' half diagonal); a range-limited query gets a smaller, cheaper canvas.
     Its side is an even number of pixels, so the ego sits on a pixel corner.
     """
     h, w = qframe.shape
-    side = int(math.ceil(math.hypot(h, w)))
-    side += side % 2
-    half = side * qframe.resolution / 2
+    full = 0.5 * math.hypot(h, w) * qframe.resolution
+    radius = full if radius_m is None else min(float(radius_m), full)
+    half_px = max(1, int(math.ceil(radius / qframe.resolution - 1e-6)))
+    half = half_px * qframe.resolution
     return MapFrame((-half, -half, half, half), qframe.resolution)
 
 
@@ -201,3 +217,50 @@ def rotate_query(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaw: f
 def query_to_window_transform(query: BEVRaster, window: MapRaster, pose: Pose2D) -> np.ndarray:
     """3x3 transform: query continuous pixels -> window continuous pixels, for ``pose``."""
     return pixel_transform(window.frame.pixel_from_world(), pose, query.frame.pixel_from_ego())
+
+
+@dataclass(frozen=True)
+class TransformCheck:
+    """How far a fitted query -> map transform is from a rigid motion at the query's scale."""
+
+    pose: Pose2D
+    #: lengths of the projected forward and left axes over their true length
+    scale_forward: float
+    scale_left: float
+    #: signed angle from the projected forward axis to the projected left axis, minus 90 deg
+    skew_deg: float
+
+    def reason_not_rigid(self, *, max_scale_error: float, max_skew_deg: float) -> str:
+        """Empty if rigid enough, else why not."""
+        if abs(self.skew_deg) > 90.0:
+            return "transform mirrors the query"
+        for name, s in (("forward", self.scale_forward), ("left", self.scale_left)):
+            if abs(s - 1.0) > max_scale_error:
+                return (f"transform scales the query's {name} axis by {s:.3f} (scale is known: "
+                        f"|scale - 1| must be <= {max_scale_error:g})")
+        if abs(self.skew_deg) > max_skew_deg:
+            return f"transform shears the query by {self.skew_deg:.1f} deg (> {max_skew_deg:g})"
+        return ""
+
+
+def pose_from_transform(transform: np.ndarray, query_frame: EgoFrame, map_frame: MapFrame, *,
+                        axis_m: float = 10.0) -> TransformCheck:
+    """World pose from a query -> map continuous-pixel transform (affine or homography).
+
+    The ego origin and the tips of its forward and left axes (``axis_m`` long) are
+    projected through the transform; the origin gives the position, the forward
+    axis the heading, and the axes' lengths and angle tell how rigid the transform is.
+    """
+    t = np.asarray(transform, float)
+    if t.shape == (2, 3):
+        t = np.vstack([t, [0.0, 0.0, 1.0]])
+    ego = np.array([[0.0, 0.0], [axis_m, 0.0], [0.0, axis_m]])
+    uv = np.c_[query_frame.to_pixel(ego), np.ones(3)] @ t.T
+    if np.any(np.abs(uv[:, 2]) < 1e-9):
+        raise ValueError("transform sends the query centre to infinity")
+    world = map_frame.to_world(uv[:, :2] / uv[:, 2:3])
+    f, l = world[1] - world[0], world[2] - world[0]
+    yaw = math.atan2(f[1], f[0])
+    skew = math.degrees(math.atan2(f[0] * l[1] - f[1] * l[0], f @ l)) - 90.0
+    return TransformCheck(Pose2D(float(world[0, 0]), float(world[0, 1]), yaw),
+                          float(np.hypot(*f) / axis_m), float(np.hypot(*l) / axis_m), float(skew))

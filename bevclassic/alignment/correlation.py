@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -29,15 +30,16 @@ from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
-from ._ncc import MapSpectrum, masked_ncc, parabolic_offset, subpixel_peak
+from ._ncc import MapSpectrum, masked_ncc, masked_ncc_local, parabolic_offset, subpixel_peak
 from ._search import (SearchRegion, common_classes, map_canvas, query_at, query_to_window_transform,
-                      rotate_query, rotated_canvas_frame, search_region, seed_headings)
+                      rotate_query, rotated_canvas_frame, search_region, seed_headings,
+                      valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
            "correlation_search"]
 
 #: answers at or above this confidence are the trustworthy ones
-CONFIDENCE_THRESHOLD = 0.25
+CONFIDENCE_THRESHOLD = 0.3
 #: relative margin ``1 - second / best`` that maps to confidence 1
 CONFIDENCE_SCALE = 0.3
 
@@ -59,16 +61,33 @@ class _Level:
     valid: np.ndarray
     qframe: object
     canvas: MapFrame
+    blur_m: float = 0.0
 
     @property
     def half_m(self) -> float:
         return (self.canvas.bounds[2] - self.canvas.bounds[0]) / 2
 
 
-def _prepare_level(query: BEVRaster, classes, resolution: float, weights: np.ndarray) -> _Level:
+def _blur(stack: np.ndarray, sigma_px: float) -> np.ndarray:
+    import cv2
+
+    if sigma_px <= 0:
+        return stack
+    return np.stack([cv2.GaussianBlur(s, (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE)
+                     for s in stack])
+
+
+def _prepare_level(query: BEVRaster, classes, resolution: float, weights: np.ndarray,
+                   blur_m: float) -> _Level:
     layers, valid, qframe = query_at(query, classes, resolution)
+    if blur_m > 0:
+        # normalised convolution: unknown pixels do not leak into the known ones
+        num = _blur(np.concatenate([layers * valid[None], valid[None]]), blur_m / resolution)
+        layers = np.where(valid[None] > 0, num[:-1] / np.maximum(num[-1:], 1e-6), 0.0)
     layers = layers * weights[:, None, None]
-    return _Level(resolution, layers, valid, qframe, rotated_canvas_frame(qframe))
+    radius = valid_radius_m(valid > 0.5, qframe)
+    return _Level(resolution, layers.astype(np.float32), valid, qframe,
+                  rotated_canvas_frame(qframe, radius), blur_m)
 
 
 def _templates(level: _Level, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -77,11 +96,13 @@ def _templates(level: _Level, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return np.stack(t), np.stack(m)
 
 
-def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int) -> np.ndarray:
+def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int,
+              centre: tuple[int, int] | None = None) -> np.ndarray:
+    """NCC surfaces for each heading; with ``centre`` the map variance is taken there."""
     out = []
     for s in range(0, len(yaws), batch):
         t, m = _templates(level, yaws[s:s + batch])
-        out.append(masked_ncc(spec, t, m))
+        out.append(masked_ncc(spec, t, m) if centre is None else masked_ncc_local(spec, t, m, centre))
     return np.concatenate(out)
 
 
@@ -97,6 +118,7 @@ def _search_canvas(window: MapRaster, classes, weights, level: _Level, center_bo
     h = level.half_m
     b = (center_bounds[0] - h, center_bounds[1] - h, center_bounds[2] + h, center_bounds[3] + h)
     layers, _known, frame = map_canvas(window, classes, b, level.resolution)
+    layers = _blur(layers, level.blur_m / level.resolution)
     return MapSpectrum(layers * weights[:, None, None], level.canvas.shape), frame
 
 
@@ -106,11 +128,10 @@ def _circ_diff_deg(a, b):
 
 def _pick_peaks(vol: np.ndarray, yaws_deg: np.ndarray, xy: np.ndarray, n: int,
                 exclusion_m: float, exclusion_deg: float) -> list[tuple[int, int, int, float]]:
-    """Greedy non-maximum suppression over (heading, row, col); returns n+1 picks at most
-    so the caller also sees the best score outside the first pick's neighbourhood."""
+    """Greedy non-maximum suppression over (heading, row, col): at most ``n`` picks."""
     vol = vol.copy()
     picks = []
-    for _ in range(n + 1):
+    for _ in range(n):
         idx = int(np.argmax(vol))
         k, r, c = np.unravel_index(idx, vol.shape)
         val = float(vol[k, r, c])
@@ -126,12 +147,13 @@ def _pick_peaks(vol: np.ndarray, yaws_deg: np.ndarray, xy: np.ndarray, n: int,
 
 
 def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion, seeds: list[float],
-                       cfg: "CorrelationAligner.Config") -> tuple[Peak | None, float, float, dict]:
+                       cfg: "CorrelationAligner.Config", seed_pose: Pose2D | None = None) -> tuple[Peak | None, float, float, dict]:
     """Run the coarse-to-fine search; returns (best peak, level-0 best, level-0 second, debug)."""
     classes = common_classes(query, window)
     weights = np.array([float(cfg.class_weights.get(c, 1.0)) for c in classes], np.float32)
     weights = np.sqrt(np.maximum(weights, 0.0))
-    levels = [_prepare_level(query, classes, r, weights) for r in cfg.resolutions]
+    blurs = cfg.blur_m or (0.0,) * len(cfg.resolutions)
+    levels = [_prepare_level(query, classes, r, weights, b) for r, b in zip(cfg.resolutions, blurs)]
     steps = [float(s) for s in cfg.heading_steps_deg]
 
     # -- level 0: all positions of the block, seeded or full heading sweep -----------------
@@ -147,40 +169,59 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
     xy0 = _ego_world(frame0, lv0, rr, cc)
     vol[:, ~region.contains(xy0)] = -np.inf
-    picks = _pick_peaks(vol, yaws, xy0, cfg.hypotheses, cfg.exclusion_m, cfg.exclusion_deg)
+    picks = _pick_peaks(vol, yaws, xy0, cfg.hypotheses, cfg.hypothesis_spacing_m,
+                        cfg.hypothesis_spacing_deg)
     debug = {"level0_best_surface": np.max(vol, axis=0), "level0_yaws_deg": yaws}
     if not picks:
         return None, 0.0, 0.0, debug
-    best0 = picks[0][3]
-    hyps = picks[: cfg.hypotheses]
+    # states: (yaw_deg, xy, score at the current level, level-0 score, is the seed's)
+    states = [(float(yaws[k]), xy0[r, c], s0, s0, False) for k, r, c, s0 in picks]
+    if seed_pose is not None and cfg.seed_radius_m > 0:
+        # the coarse pose's own basin always reaches the last level: coarse levels can
+        # prefer a sliding mode along a curved road that only the finest level rejects
+        near = np.hypot(xy0[..., 0] - seed_pose.x, xy0[..., 1] - seed_pose.y) <= cfg.seed_radius_m
+        if np.any(near & np.isfinite(vol).any(axis=0)):
+            masked = np.where(near[None], vol, -np.inf)
+            k, r, c = np.unravel_index(int(np.argmax(masked)), vol.shape)
+            if np.isfinite(masked[k, r, c]):
+                dup = [i for i, st in enumerate(states)
+                       if np.hypot(*(st[1] - xy0[r, c])) < cfg.hypothesis_spacing_m
+                       and _circ_diff_deg(st[0], yaws[k]) < cfg.hypothesis_spacing_deg]
+                if dup:
+                    st = states[dup[0]]
+                    states[dup[0]] = st[:4] + (True,)
+                else:
+                    states.append((float(yaws[k]), xy0[r, c], float(vol[k, r, c]),
+                                   float(vol[k, r, c]), True))
+    debug["level0_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
 
     # -- finer levels: local search around each hypothesis ----------------------------------
-    # every hypothesis goes through the intermediate levels; only the best one through the last
-    states = [(float(yaws[k]), xy0[r, c], s0, s0) for k, r, c, s0 in hyps]
+    # every hypothesis goes through the intermediate levels; the best few (and the seed's)
+    # through the last
     for li in range(1, len(levels)):
-        last = li == len(levels) - 1
-        if last:
-            states = [max(states, key=lambda st: st[2])]
+        if li == len(levels) - 1:
+            ranked = sorted(states, key=lambda st: -st[2])
+            states = ranked[: cfg.final_hypotheses] + [st for st in ranked[cfg.final_hypotheses:]
+                                                       if st[4]]
+        local_var = (cfg.refine_variance == "centre"
+                     or (cfg.refine_variance == "last" and li == len(levels) - 1))
         states = [(*_refine(window, classes, weights, levels[li], region, yaw_deg, xy, steps[li],
-                            steps[li - 1], cfg.refine_radius_m[li - 1], cfg), s0)
-                  for yaw_deg, xy, _score, s0 in states]
-    yaw_deg, xy, score, s0 = max(states, key=lambda st: st[2])
+                            steps[li - 1], cfg.refine_radius_m[li - 1], cfg, local_var), s0, sd)
+                  for yaw_deg, xy, _score, s0, sd in states]
+        debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
+    yaw_deg, xy, score, s0, _ = max(states, key=lambda st: st[2])
     peak = Peak(Pose2D(float(xy[0]), float(xy[1]), wrap_angle(math.radians(yaw_deg))), score)
     # second peak: the best level-0 score outside the chosen answer's neighbourhood
-    second = 0.0
     ans = peak.pose
-    for k, r, c, val in picks:
-        d = math.hypot(xy0[r, c, 0] - ans.x, xy0[r, c, 1] - ans.y)
-        dh = float(_circ_diff_deg(yaws[k], math.degrees(ans.yaw)))
-        if d >= cfg.exclusion_m or dh >= cfg.exclusion_deg:
-            second = max(second, val)
-    if len(picks) <= 1:
-        second = 0.0
+    near_h = _circ_diff_deg(yaws, math.degrees(ans.yaw)) < cfg.exclusion_deg
+    near_p = np.hypot(xy0[..., 0] - ans.x, xy0[..., 1] - ans.y) < cfg.exclusion_m
+    outside = ~(near_h[:, None, None] & near_p[None])
+    second = float(np.max(vol[outside])) if np.any(outside & np.isfinite(vol)) else 0.0
     return peak, max(s0, 1e-9), second, debug
 
 
 def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_deg: float, xy,
-            step: float, prev_step: float, radius: float, cfg):
+            step: float, prev_step: float, radius: float, cfg, local_var: bool):
     """Local search at one level; returns (yaw_deg, xy, score) of the interpolated peak."""
     # the previous level's interpolated heading is good to about half its step
     n = max(1, int(math.ceil(0.5 * prev_step / step - 1e-9)))
@@ -188,11 +229,15 @@ def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_d
     spec, frame = _search_canvas(window, classes, weights, level, center_b)
     cache: dict[float, np.ndarray] = {}
     center = yaw_deg
-    for _attempt in range(3):
+    for _attempt in range(2):
         yaws = np.round(center + step * np.arange(-n, n + 1), 6)
         todo = np.array([y for y in yaws if y not in cache])
         if len(todo):
-            for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch)):
+            centre = None
+            if local_var:
+                oh, ow = spec.out_shape
+                centre = (oh // 2, ow // 2)
+            for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch, centre)):
                 cache[float(y)] = s
         vol = np.stack([cache[float(y)] for y in yaws])
         oh, ow = vol.shape[1:]
@@ -226,11 +271,25 @@ class CorrelationAligner:
         heading_steps_deg: tuple[float, ...] = (3.0, 1.0, 0.5)
         #: +- span swept around each heading seed at level 0 (when the candidate has seeds)
         seed_span_deg: float = 9.0
+        #: the best level-0 peak within this distance of the candidate's pose is refined to
+        #: the last level whatever its rank (0 = no special treatment)
+        seed_radius_m: float = 5.0
         #: +- position window of each finer level around the previous estimate, metres
         refine_radius_m: tuple[float, ...] = (4.0, 1.5)
+        #: map variance of the finer levels' NCC: at every placement ("exact"), or at the
+        #: centre of their small search window only ("centre": all finer levels, "last": the
+        #: last level only; faster, see the benchmark for the accuracy)
+        refine_variance: Literal["exact", "centre", "last"] = "last"
+        #: Gaussian blur (sigma, metres) of query and map at each level; empty = none
+        blur_m: tuple[float, ...] = ()
         #: distinct level-0 peaks refined at the finer levels
         hypotheses: int = 3
-        #: a peak's neighbourhood for the second-peak ratio and the suppression of duplicates
+        #: minimum distance between two of those hypotheses (position and heading)
+        hypothesis_spacing_m: float = 4.0
+        hypothesis_spacing_deg: float = 10.0
+        #: of those, the best ones (at the previous level) refined at the last level
+        final_hypotheses: int = 1
+        #: a peak's neighbourhood for the second-peak ratio of the confidence
         exclusion_m: float = 6.0
         exclusion_deg: float = 20.0
         #: relative weight of each class in the joint NCC (missing = 1)
@@ -252,10 +311,12 @@ class CorrelationAligner:
                 raise ValueError(f"heading_steps_deg needs {n} values (one per level)")
             if len(self.refine_radius_m) != n - 1:
                 raise ValueError(f"refine_radius_m needs {n - 1} values (one per finer level)")
+            if self.blur_m and (len(self.blur_m) != n or any(b < 0 for b in self.blur_m)):
+                raise ValueError(f"blur_m needs {n} values >= 0 (one per level) or none")
             if any(r <= 0 for r in self.resolutions) or any(s <= 0 for s in self.heading_steps_deg):
                 raise ValueError("resolutions and heading steps must be positive")
-            if self.hypotheses < 1 or self.batch < 1:
-                raise ValueError("hypotheses and batch must be >= 1")
+            if self.hypotheses < 1 or self.final_hypotheses < 1 or self.batch < 1:
+                raise ValueError("hypotheses, final_hypotheses and batch must be >= 1")
             for k, v in self.class_weights.items():
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
                     raise ValueError(f"class_weights[{k!r}] must be a number >= 0, got {v!r}")
@@ -276,7 +337,8 @@ class CorrelationAligner:
                                     f"(< min_valid_fraction {cfg.min_valid_fraction:.1%})")
         region = search_region(window, grid, candidate)
         seeds = [] if cfg.ignore_seeds else seed_headings(candidate)
-        peak, best0, second, debug = correlation_search(query, window, region, seeds, cfg)
+        seed_pose = None if cfg.ignore_seeds else candidate.pose
+        peak, best0, second, debug = correlation_search(query, window, region, seeds, cfg, seed_pose)
         debug["process_time_s"] = time.process_time() - t0
         if peak is None:
             return Alignment.failed("no placement of the query inside the block", debug=debug)

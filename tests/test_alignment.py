@@ -1,0 +1,222 @@
+"""Fine aligners recover known SE(2) poses, decline foreign queries, and refuse bad options."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bevclassic import registry
+from bevclassic.errors import ConfigError
+from bevclassic.geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
+from bevclassic.grid import SearchGrid
+from bevclassic.raster import BEVRaster, render_query
+from bevclassic.stages import Aligner, Candidate
+
+ALIGNERS = ["correlation", "ecc", "orb", "sift", "akaze"]
+
+
+def _threshold(name: str) -> float:
+    import sys
+
+    return sys.modules[registry.get("aligner", name).cls.__module__].CONFIDENCE_THRESHOLD
+
+
+@pytest.fixture(scope="module")
+def town():
+    from bevclassic.synth import make_town
+
+    return make_town(41, size_m=600.0)
+
+
+@pytest.fixture(scope="module")
+def other_town():
+    from bevclassic.synth import make_town
+
+    return make_town(42, size_m=600.0)
+
+
+def _rich_pose(town, seed: int) -> Pose2D:
+    """A deterministic drive pose whose view holds markings and junction structure."""
+    from bevclassic.synth import sample_drive_pose
+
+    rng = np.random.default_rng(seed)
+    for _ in range(200):
+        p = sample_drive_pose(town, rng, margin_m=80.0)
+        q = render_query(town.map, p)
+        frac = q.layers.reshape(len(q.classes), -1).mean(axis=1)
+        da, ped = frac[q.classes.index("drivable_area")], frac[q.classes.index("ped_crossing")]
+        if da > 0.12 and ped > 0.002:
+            return p
+    raise AssertionError("no informative pose found in the test town")
+
+
+def _window_around(town, pose: Pose2D, offset=(60.0, -80.0)):
+    """A 500 m window (pixel-aligned) holding ``pose``, its centre offset from it."""
+    x0 = min(max(round((pose.x + offset[0] - 250.0) * 2) / 2, town.bounds[0]), town.bounds[2] - 500.0)
+    y0 = min(max(round((pose.y + offset[1] - 250.0) * 2) / 2, town.bounds[1]), town.bounds[3] - 500.0)
+    win = (x0, y0, x0 + 500.0, y0 + 500.0)
+    return town.map.crop(win), SearchGrid(win, 10)
+
+
+@pytest.fixture(scope="module")
+def scene(town):
+    pose = _rich_pose(town, 7)
+    window, grid = _window_around(town, pose)
+    return pose, render_query(town.map, pose), window, grid
+
+
+@pytest.mark.parametrize("name", ALIGNERS)
+def test_recovers_known_pose_on_clean_raster(scene, name):
+    pose, query, window, grid = scene
+    aligner = registry.create("aligner", name)
+    assert isinstance(aligner, Aligner)
+    a = aligner.align(query, window, grid, Candidate(grid.cell_of(pose.xy), 1.0))
+    assert a.ok, a.reason
+    assert a.pose.distance(pose) < 0.5
+    assert math.degrees(a.pose.yaw_error(pose)) < 0.5
+    assert a.confidence >= _threshold(name)
+    # the transform maps the query's ego origin onto the true position in window pixels
+    centre_q = np.r_[query.frame.to_pixel(np.zeros(2)), 1.0]
+    uv = a.transform @ centre_q
+    true_uv = window.frame.to_pixel(pose.xy)
+    np.testing.assert_allclose(uv[:2] / uv[2], true_uv, atol=1.0)  # 0.5 m at 0.5 m/px
+
+
+def test_homography_model_recovers_pose(scene):
+    pose, query, window, grid = scene
+    a = registry.create("aligner", "sift", {"model": "homography"}).align(
+        query, window, grid, Candidate(grid.cell_of(pose.xy), 1.0))
+    assert a.ok, a.reason
+    assert a.pose.distance(pose) < 0.5 and math.degrees(a.pose.yaw_error(pose)) < 0.5
+
+
+def test_correlation_uses_a_coarse_pose_hypothesis(scene):
+    pose, query, window, grid = scene
+    hyp = Pose2D(pose.x + 3.0, pose.y - 2.0, wrap_angle(pose.yaw + math.radians(4.0)))
+    a = registry.create("aligner", "correlation").align(
+        query, window, grid, Candidate(grid.cell_of(pose.xy), 1.0, hyp))
+    assert a.ok, a.reason
+    assert a.pose.distance(pose) < 0.5 and math.degrees(a.pose.yaw_error(pose)) < 0.5
+    # the sweep stayed around the seed heading instead of the full circle
+    yaws = a.debug["level0_yaws_deg"]
+    assert len(yaws) < 20
+    assert np.all(np.abs((yaws - math.degrees(hyp.yaw) + 180) % 360 - 180) <= 9.0 + 1e-6)
+
+
+def test_block_clipped_at_window_edge(town):
+    """Truth in a corner cell: the 3x3 block is clipped to 2x2 cells, scale unchanged."""
+    pose = _rich_pose(town, 11)
+    size, cells = 250.0, 5  # 50 m cells, like the paper's grid, on a smaller window
+    # per axis, put the truth 25 m inside whichever window edge keeps the window in the town
+    x0 = pose.x - 25.0 if pose.x - 25.0 + size <= town.bounds[2] else pose.x + 25.0 - size
+    y0 = pose.y - 25.0 if pose.y - 25.0 + size <= town.bounds[3] else pose.y + 25.0 - size
+    x0, y0 = round(x0 * 2) / 2, round(y0 * 2) / 2
+    win = (x0, y0, x0 + size, y0 + size)
+    window, grid = town.map.crop(win), SearchGrid(win, cells)
+    cell = grid.cell_of(pose.xy)
+    assert cell[0] in (0, cells - 1) and cell[1] in (0, cells - 1)
+    b = grid.block_bounds(*cell)
+    assert (b[2] - b[0], b[3] - b[1]) == (100.0, 100.0)
+    a = registry.create("aligner", "correlation").align(render_query(town.map, pose), window, grid,
+                                                         Candidate(cell, 1.0))
+    assert a.ok and a.pose.distance(pose) < 0.5
+    assert grid.block_bounds(*cell) == a.debug["block"]
+
+
+@pytest.mark.parametrize("name", ALIGNERS)
+def test_foreign_query_is_not_a_confident_fix(scene, other_town, name):
+    """Queries from another town: declined or below the documented confidence threshold."""
+    _pose, _query, window, grid = scene
+    from bevclassic.synth import sample_drive_pose
+
+    rng = np.random.default_rng(3)
+    aligner = registry.create("aligner", name)
+    for _ in range(3):
+        foreign = render_query(other_town.map, sample_drive_pose(other_town, rng, margin_m=60.0))
+        a = aligner.align(foreign, window, grid, Candidate((4, 4), 1.0))
+        assert (not a.ok) or a.confidence < _threshold(name), (a.pose, a.confidence)
+        if not a.ok:
+            assert a.reason
+
+
+@pytest.mark.parametrize("name", ALIGNERS)
+def test_unknown_config_key_raises(name):
+    with pytest.raises(ConfigError, match="unknown key 'bogus'"):
+        registry.create("aligner", name, {"bogus": 1})
+
+
+@pytest.mark.parametrize("name,options,match", [
+    ("correlation", {"resolutions": [2.0, 1.0], "heading_steps_deg": [3.0]}, "heading_steps_deg"),
+    ("correlation", {"refine_variance": "sometimes"}, "refine_variance"),
+    ("orb", {"model": "affine"}, "model"),
+    ("sift", {"ratio": 1.5}, "ratio"),
+    ("ecc", {"gauss_filter": 4}, "gauss_filter"),
+    ("ecc", {"correlation": {"bogus": 1}}, "bogus"),
+])
+def test_bad_option_values_raise(name, options, match):
+    with pytest.raises(ConfigError, match=match):
+        registry.create("aligner", name, options)
+
+
+@pytest.mark.parametrize("name", ALIGNERS)
+def test_query_without_observed_pixels_fails_with_reason(scene, name):
+    _pose, query, window, grid = scene
+    blind = BEVRaster(query.layers, query.classes, query.frame, np.zeros(query.shape, bool))
+    a = registry.create("aligner", name).align(blind, window, grid, Candidate((4, 4), 1.0))
+    assert not a.ok and a.reason
+
+
+def test_unknown_query_pixels_do_not_count(scene):
+    """Garbage in the unknown part of a query must not move the answer."""
+    pose, query, window, grid = scene
+    rng = np.random.default_rng(0)
+    valid = query.valid.copy()
+    valid[:, :80] = False  # the left 40 m are unknown ...
+    layers = query.layers.copy()
+    layers[:, ~valid] = rng.random((len(query.classes), int((~valid).sum()))) > 0.5  # ... and noise
+    q = BEVRaster(layers, query.classes, query.frame, valid)
+    a = registry.create("aligner", "correlation").align(q, window, grid, Candidate(grid.cell_of(pose.xy), 1.0))
+    assert a.ok and a.pose.distance(pose) < 0.5
+
+
+def test_masked_ncc_matches_direct_formula():
+    from bevclassic.alignment._ncc import MapSpectrum, masked_ncc
+
+    rng = np.random.default_rng(1)
+    m = rng.random((3, 20, 22)).astype(np.float32)
+    t = rng.random((2, 3, 7, 6)).astype(np.float32)
+    mask = (rng.random((2, 7, 6)) > 0.3).astype(np.float32)
+    out = masked_ncc(MapSpectrum(m, (7, 6)), t, mask)
+    assert out.shape == (2, 14, 17)
+    for k, i, j in [(0, 0, 0), (1, 5, 9), (1, 13, 16)]:
+        sel = mask[k] > 0
+        q = t[k][:, sel]
+        p = m[:, i:i + 7, j:j + 6][:, sel]
+        q = q - q.mean(axis=1, keepdims=True)
+        p = p - p.mean(axis=1, keepdims=True)
+        assert out[k, i, j] == pytest.approx((q * p).sum() / math.sqrt((q * q).sum() * (p * p).sum()),
+                                             abs=1e-4)
+
+
+def test_transform_check_rejects_scale_and_shear():
+    from bevclassic.alignment._search import pose_from_transform
+
+    qf = EgoFrame.square(100.0, 0.5)
+    mf = MapFrame((0.0, 0.0, 200.0, 200.0), 0.5)
+    pose = Pose2D(100.0, 90.0, 0.3)
+    from bevclassic.geometry import pixel_transform
+
+    t = pixel_transform(mf.pixel_from_world(), pose, qf.pixel_from_ego())
+    c = pose_from_transform(t, qf, mf)
+    assert c.pose.distance(pose) < 1e-9 and abs(c.pose.yaw - 0.3) < 1e-9
+    assert c.reason_not_rigid(max_scale_error=0.1, max_skew_deg=5) == ""
+    scaled = t @ np.diag([1.3, 1.3, 1.0])
+    assert "scale" in pose_from_transform(scaled, qf, mf).reason_not_rigid(max_scale_error=0.1,
+                                                                             max_skew_deg=5)
+    sheared = t @ np.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    why = pose_from_transform(sheared, qf, mf).reason_not_rigid(max_scale_error=0.5, max_skew_deg=5)
+    assert "shear" in why
+    mirrored = t @ np.diag([-1.0, 1.0, 1.0])
+    assert "mirror" in pose_from_transform(mirrored, qf, mf).reason_not_rigid(max_scale_error=0.5,
+                                                                             max_skew_deg=5)
