@@ -47,6 +47,19 @@ def _dataset(root: Path, *, seed: int, samples: int, level: str, frames: int) ->
     return root
 
 
+def _code_note() -> str:
+    """The commit the numbers come from, and whether the stage code had local edits."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "bevclassic"], cwd=REPO,
+                               capture_output=True, text=True, check=True).stdout.strip().splitlines()
+    except (OSError, subprocess.CalledProcessError):
+        return "code version unknown (not a git checkout)"
+    return f"code: commit {head}" + (f" with {len(dirty)} uncommitted file(s) under bevclassic/ "
+                                     "(stages were still being tuned)" if dirty else "")
+
+
 def _machine_note() -> str:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -66,6 +79,16 @@ def run_benches(python: str) -> list[tuple[str, int, float]]:
     return out
 
 
+def _add_wall(out: Path, wall: float, new: int) -> float:
+    """Accumulate the eval wall time of a run folder across resumed calls; returns the total."""
+    path = out / "run_all_wall.json"
+    rec = json.loads(path.read_text()) if path.is_file() else {"wall_s": 0.0, "samples": 0}
+    if new:
+        rec = {"wall_s": rec["wall_s"] + wall, "samples": rec["samples"] + new}
+        path.write_text(json.dumps(rec) + "\n")
+    return rec["wall_s"]
+
+
 def run_pipeline(work: Path, *, samples: int, seed: int, workers: int, preset: str) -> Path:
     from bevclassic.config import parse_overrides
     from bevclassic.evaluate import evaluate
@@ -74,7 +97,7 @@ def run_pipeline(work: Path, *, samples: int, seed: int, workers: int, preset: s
 
     sections = []
     verdicts = []
-    t_start = time.perf_counter()
+    total_wall = 0.0
     for level in LEVELS:
         data = _dataset(work / "data" / f"{level}_s{seed}_n{samples}", seed=seed, samples=samples,
                         level=level, frames=max(FRAMES))
@@ -83,8 +106,10 @@ def run_pipeline(work: Path, *, samples: int, seed: int, workers: int, preset: s
             label, cfg = resolve(preset, parse_overrides([f"frames={frames}"]))
             out = work / "runs" / f"{level}_f{frames}"
             t0 = time.perf_counter()
-            evaluate(data, out, cfg, label=label, workers=workers)
-            print(f"[run_all] {level} frames={frames}: {time.perf_counter() - t0:.0f} s", flush=True)
+            run = evaluate(data, out, cfg, label=label, workers=workers)
+            wall = time.perf_counter() - t0
+            print(f"[run_all] {level} frames={frames}: {wall:.0f} s", flush=True)
+            total_wall += _add_wall(out, wall if run.new else 0.0, run.new)
             metrics, record = load_run(out)
             rows.append((f"{level}, {frames} frame{'s' if frames > 1 else ''}", metrics, record))
         table = compare_table(rows)
@@ -104,7 +129,9 @@ def run_pipeline(work: Path, *, samples: int, seed: int, workers: int, preset: s
              f"- preset `{preset}` (`bevclassic presets --show {preset}`) with `--set frames=K`; "
              "fusion: mean over the frames that observed each pixel",
              f"- {_machine_note()}",
-             f"- total time {time.perf_counter() - t_start:.0f} s with {workers} worker(s)", "",
+             f"- {_code_note()} (at the end of the run)",
+             f"- eval wall time of the 12 runs {total_wall:.0f} s with {workers} worker(s) "
+             "(dataset generation excluded)", "",
              "## More frames on each level (Recall@1 m, overall)", ""]
     for level, r1, t1, mono in verdicts:
         seq = " -> ".join(f"{100 * v:.1f}%" for v in r1)
@@ -152,7 +179,8 @@ def run_throughput(work: Path, *, samples: int, seed: int, workers: int, preset:
              f"- dataset generation (not part of the goal): {gen:.0f} s",
              f"- goal: 1,000 noisy samples in under 5 minutes on 2 cores "
              f"(scaled to {samples} samples: {goal * samples / 1000:.0f} s)",
-             f"- {_machine_note()}"]
+             f"- {_machine_note()}",
+             f"- {_code_note()} (at the end of the run)"]
     path = REPO / "eval" / "results" / "pipeline_throughput.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(f"[run_all] wrote {path}", flush=True)
