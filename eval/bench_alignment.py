@@ -35,7 +35,9 @@ sys.path.insert(0, str(REPO))
 
 LEVELS = ("clean", "noisy", "hard")
 CONDITIONS = ("block", "seeded", "e2e")
-DEFAULT_ALIGNERS = ("correlation", "ecc", "orb", "sift", "sift:model=homography")
+DEFAULT_ALIGNERS = ("correlation", "ecc", "orb", "sift", "sift:model=homography", "akaze")
+#: aligners that ignore a pose hypothesis: their ``seeded`` row would repeat ``block``
+SEEDLESS = ("orb", "sift", "akaze")
 SEED_BASE = 7100           # held out: tests and development use other seeds
 QUERIES_PER_TOWN = 50
 SEED_SIGMA_M = 3.0
@@ -122,8 +124,11 @@ def run_task(task) -> list[dict]:
             r = ret.retrieve(query, index)
             t_coarse = time.process_time() - t
             cands["e2e"] = (r.best, t_coarse) if r.ok and r.best is not None else (None, t_coarse)
+        done = {}
         for cond, (cand, t_coarse) in cands.items():
-            for spec in aligners:
+            for spec in sorted(aligners, key=lambda a: a != "correlation"):
+                if cond == "seeded" and parse_aligner(spec)[0] in SEEDLESS:
+                    continue
                 rec = {"level": level, "index": i, "condition": cond, "aligner": spec,
                        "coarse_ms": 1000 * t_coarse}
                 if cand is None:
@@ -132,9 +137,17 @@ def run_task(task) -> list[dict]:
                     out.append(rec)
                     continue
                 al = _stage("aligner", spec)
-                t = time.process_time()
-                a = al.align(query, window, grid, cand)
-                ms = 1000 * (time.process_time() - t)
+                if spec == "ecc" and (cond, "correlation") in done:
+                    # ecc = the default correlation aligner + ECC: reuse the correlation answer
+                    seed, seed_ms = done[(cond, "correlation")]
+                    t = time.process_time()
+                    a = al.refine_alignment(query, window, seed)
+                    ms = seed_ms + 1000 * (time.process_time() - t)
+                else:
+                    t = time.process_time()
+                    a = al.align(query, window, grid, cand)
+                    ms = 1000 * (time.process_time() - t)
+                done[(cond, spec)] = (a, ms)
                 has = a.ok and a.pose is not None
                 rec.update(ok=bool(a.ok), ms=ms, conf=float(a.confidence),
                            cell_ok=bool(grid.cells_within(cand.cell, true_cell, 0)),
@@ -215,7 +228,8 @@ def render(rows: dict, args, wall_s: float) -> str:
              f"hypothesis (360 deg sweep); `seeded` = true cell + hypothesis N(0, {SEED_SIGMA_M:g} m), "
              f"N(0, {SEED_SIGMA_DEG:g} deg); `e2e` = the `{args.retriever}` retriever's top cell and its "
              "hypotheses. ms = fine stage only, `time.process_time()` on one core (the machine is shared: "
-             "noisy). A declined answer is a miss.", "",
+             "noisy). A declined answer is a miss. Feature aligners ignore pose hypotheses, so they "
+             "have no `seeded` rows (they would repeat `block`).", "",
              "Paper (BEVMapMatch, nuScenes, learned matcher on predicted BEV): R@1m 38.5-39.8 %, "
              "R@2m 52-54 %.", ""]
     head = ("| level | condition | aligner | n | R@1m | R@2m | R@5m | R@10m | H@1° | H@3° | H@5° | "
@@ -269,33 +283,45 @@ def main(argv=None) -> int:
     for level in args.levels:
         for t in range(idx[0] // QUERIES_PER_TOWN, idx[-1] // QUERIES_PER_TOWN + 1):
             chunk = [i for i in idx if i // QUERIES_PER_TOWN == t]
-            for s in range(0, len(chunk), 25):
-                tasks.append((level, chunk[s:s + 25], tuple(args.aligners), tuple(args.conditions),
+            for s in range(0, len(chunk), 10):
+                tasks.append((level, chunk[s:s + 10], tuple(args.aligners), tuple(args.conditions),
                               args.retriever))
+    # interleave the levels so that a partial run covers all of them
+    tasks.sort(key=lambda t: (t[1][0], LEVELS.index(t[0])))
     t0 = time.time()
-    records = []
+    records: list[dict] = []
+
+    def write(partial: str = "") -> str:
+        text = render(summarize(records), args, time.time() - t0)
+        if partial:
+            text = text.replace("\n\n", f"\n\n**Partial run: {partial}.**\n\n", 1)
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(text)
+        if args.records:
+            with open(args.records, "w") as f:
+                for r in records:
+                    f.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                        for k, v in r.items()}) + "\n")
+        return text
+
+    def progress(k: int) -> None:
+        print(f"{k + 1}/{len(tasks)} tasks", file=sys.stderr, flush=True)
+        if k + 1 < len(tasks):
+            write(f"{k + 1} of {len(tasks)} tasks done")
+
     if args.workers > 1:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(args.workers) as pool:
             for k, rs in enumerate(pool.imap_unordered(run_task, tasks)):
                 records += rs
-                print(f"{k + 1}/{len(tasks)} tasks", file=sys.stderr, flush=True)
+                progress(k)
     else:
         for k, task in enumerate(tasks):
             records += run_task(task)
-            print(f"{k + 1}/{len(tasks)} tasks", file=sys.stderr, flush=True)
-    rows = summarize(records)
-    text = render(rows, args, time.time() - t0)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-    if args.records:
-        with open(args.records, "w") as f:
-            for r in records:
-                f.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                                    for k, v in r.items()}) + "\n")
+            progress(k)
+    print(write())
     return 0
 
 

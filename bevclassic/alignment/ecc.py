@@ -80,7 +80,10 @@ class EccAligner:
 
     def align(self, query: BEVRaster, window: MapRaster, grid: SearchGrid,
               candidate: Candidate) -> Alignment:
-        seed = self.seed_aligner.align(query, window, grid, candidate)
+        return self.refine_alignment(query, window, self.seed_aligner.align(query, window, grid, candidate))
+
+    def refine_alignment(self, query: BEVRaster, window: MapRaster, seed: Alignment) -> Alignment:
+        """ECC-refine an existing correlation answer (what :meth:`align` does after seeding)."""
         if not seed.ok or seed.pose is None:
             return seed
         pose, note = self.refine(query, window, seed.pose)
