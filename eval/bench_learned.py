@@ -135,11 +135,16 @@ def main(argv=None) -> int:
         "",
         "## Held-out town",
         "",
+        "Chance = a uniformly random cell. Windows are drawn around the truth (uniform +-200 m), so "
+        "answering the window-centre cell already beats chance: that prior is the bar to clear.",
+        "",
         "| retriever | samples | top-1x1 | top-3x3 | chance top-3x3 | ms/query (process, 1 core) |",
         "|---|---|---|---|---|---|",
         f"| learned (this run) | {learned['n']} | {learned['top1']:.3f} | {learned['top3x3']:.3f} | "
         f"{learned['chance_top3x3']:.3f} | {learned['ms_per_query']:.1f} (query half; map half once per window) |",
     ]
+    lines.append(f"| always the window-centre cell (prior, ignores the query) | {learned['n']} | | "
+                 f"{learned['centre_top3x3']:.3f} | | |")
     for name, r in classical.items():
         lines.append(f"| {name} (classical) | {r['n']} | {r['top1']:.3f} | {r['top3x3']:.3f} | | "
                      f"{r['ms_per_query']:.0f} (incl. prepare) |")

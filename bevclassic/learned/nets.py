@@ -8,8 +8,13 @@ Architecture (BEVMapMatch, coarse stage)::
     query (C+1, N, N) --backbone--> (F, h, w) --1x1--> BEV tokens (h*w, D) + pos_q
     window (C+1, Hm, Wm) --backbone--> (F, hm, wm) --pool 10x10--> avg 3x3 --1x1-->
                                                    grid tokens (100, D) + pos_g
-    cross-attention (8 heads): BEV tokens query the grid tokens
-    -> LayerNorm -> mean over observed BEV tokens -> Linear(D, 100) -> logits
+    cross-attention (8 heads): BEV tokens (plus one for the whole query) query the grid tokens
+    -> [mean attended value over observed BEV tokens (D), log attention per cell (100)]
+    -> Linear(D + 100, 100) -> logits
+
+The linear head reads the attention map as well as the attended values: the attention
+map says directly which cells the BEV tokens matched (the head starts as the identity on
+it), whereas reading *which* cell was attended out of a mix of values must be learnt.
 
 The backbone is frozen (the paper freezes DINOv2); everything after it is trained.
 """
@@ -171,14 +176,18 @@ class CrossAttentionRetriever(nn.Module):
             self.proj_map = nn.Conv2d(fch, d, 1)
             n_q = self._query_token_side()
             self.pos_query = nn.Parameter(torch.randn(1, n_q * n_q, d) * 0.02)
-            # as strong as the content at the start: the values then say *which* cell
-            # was attended, which is what the linear head turns into logits
-            self.pos_grid = nn.Parameter(torch.randn(1, n * n, d))
+            self.pos_grid = nn.Parameter(torch.randn(1, n * n, d) * 0.02)
             self.norm_q = nn.LayerNorm(d)
             self.norm_g = nn.LayerNorm(d)
             self.attn = nn.MultiheadAttention(d, cfg.heads, batch_first=True)
+            self.pos_whole = nn.Parameter(torch.randn(1, 1, d) * 0.02)
             self.norm_out = nn.LayerNorm(d)
-            self.head = nn.Linear(d, n * n)
+            # reads the attended values and the attention map; starts as "logit = log attention"
+            self.head = nn.Linear(d + n * n, n * n)
+            with torch.no_grad():
+                self.head.weight[:, :d].mul_(0.1)
+                self.head.weight[:, d:].copy_(torch.eye(n * n))
+                self.head.bias.zero_()
 
     def _query_token_side(self) -> int:
         n = int(round(self.cfg.query_size_m / self.cfg.resolution))
@@ -218,14 +227,20 @@ class CrossAttentionRetriever(nn.Module):
         if tok.shape[1] != self.pos_query.shape[1]:
             raise ValueError(f"query gives {tok.shape[1]} tokens, the model was built for "
                              f"{self.pos_query.shape[1]} (query_size_m / resolution changed?)")
-        tok = self.norm_q(tok + self.pos_query)
-        out, _ = self.attn(tok, grid_tokens, grid_tokens, need_weights=False)
-        out = self.norm_out(out + tok)
         # unobserved parts of the query say nothing: weight tokens by observed fraction
         valid = F.adaptive_avg_pool2d(queries[:, -1:], f.shape[-2:]).flatten(1)
         w = valid / valid.sum(1, keepdim=True).clamp_min(1e-6)
+        # one more BEV token for the query as a whole (its observed mean), then the local ones
+        whole = (tok * w.unsqueeze(-1)).sum(1, keepdim=True)
+        tok = torch.cat([self.norm_q(whole + self.pos_whole), self.norm_q(tok + self.pos_query)], 1)
+        w = torch.cat([torch.full_like(w[:, :1], 0.5), 0.5 * w], 1)
+        out, att = self.attn(tok, grid_tokens, grid_tokens, need_weights=True, average_attn_weights=True)
+        out = self.norm_out(out)
         pooled = (out * w.unsqueeze(-1)).sum(1)
-        return self.head(pooled)
+        # how much the BEV tokens attended to each cell, as a log-ratio to uniform attention
+        k = att.shape[-1]
+        attended = torch.log((att * w.unsqueeze(-1)).sum(1) * k + 1e-4)
+        return self.head(torch.cat([pooled, attended], 1))
 
     def forward(self, queries, maps):
         return self.score(queries, self.encode_map(maps))

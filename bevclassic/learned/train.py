@@ -261,7 +261,7 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
                "parameters": total}
         if val is not None:
             rec.update({f"val_{k}": v for k, v in evaluate(model, val, config=config).items()
-                        if k in ("loss", "top1", "top3x3", "chance_top3x3")})
+                        if k in ("loss", "top1", "top3x3", "chance_top3x3", "centre_top3x3")})
         history.append(rec)
         if on_epoch is not None:
             on_epoch(rec)
@@ -278,8 +278,10 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
     Returns
     -------
     dict with n, top1 (top-1x1 accuracy), top3x3, chance_top3x3 (what a uniformly
-    random cell would score on these samples), loss, and ms_per_query (process time
-    of the query half, the map half being shared per window).
+    random cell would score on these samples), centre_top3x3 (what always answering the
+    cell holding the window centre scores: the windows are drawn around the truth, so
+    this prior beats uniform chance), loss, and ms_per_query (process time of the query
+    half, the map half being shared per window).
     """
     lam = config.lambda_ce if config else 1.0
     sig = config.sigma_d if config else 25.0
@@ -305,6 +307,7 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
     n = cfg.cells
     hit1 = hit3 = 0
     chance = 0.0
+    centre_hits = 0
     loss_sum = 0.0
     q_time = 0.0
     with torch.inference_mode():
@@ -327,9 +330,10 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
                 for e in exs:
                     r, c = e.cell
                     chance += (min(n, r + 2) - max(0, r - 1)) * (min(n, c + 2) - max(0, c - 1)) / (n * n)
+                    centre_hits += abs(r - n // 2) <= 1 and abs(c - n // 2) <= 1
     k = len(rows)
     return {"n": k, "top1": hit1 / k, "top3x3": hit3 / k, "chance_top3x3": chance / k,
-            "loss": loss_sum / k, "ms_per_query": 1000 * q_time / k}
+            "centre_top3x3": centre_hits / k, "loss": loss_sum / k, "ms_per_query": 1000 * q_time / k}
 
 
 def config_with(config: TrainConfig, **model_overrides) -> TrainConfig:
