@@ -96,7 +96,7 @@ def lidar_overlay(rig: dict) -> np.ndarray:
     col = cv2.applyColorMap(np.clip(255 - d[ok] * 6, 0, 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_JET)
     for (u, v), c in zip(uv[ok].astype(int), col[:, 0, ::-1]):
         cv2.circle(img, (int(u), int(v)), 3, tuple(int(x) for x in c), -1)
-    return _small(img, 640)
+    return _small(img, 480)
 
 
 def real_keyframe(lines: list[str]) -> None:
@@ -167,13 +167,13 @@ def real_keyframe(lines: list[str]) -> None:
               f"camera) {t_fus:.2f} s.", ""]
     # pictures
     views = fused.camera.ipm.views
+    plain = ipm_mosaic(cam_only.images, [v.camera for v in views], frame)
     tiles = []
-    for v in views:
+    for v in plain.views:
         t = _small(_mosaic_rgb(v.rgb, v.valid)[160:640, 160:640], 200)
         cv2.putText(t, v.camera.name, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1)
         tiles.append(t)
     save_rgb(PICS / "nuscenes_ipm_per_camera.png", np.vstack([np.hstack(tiles[:3]), np.hstack(tiles[3:])]))
-    plain = ipm_mosaic(cam_only.images, [v.camera for v in views], frame)
     save_rgb(PICS / "nuscenes_ipm_blend_raw.png", _small(_mosaic_rgb(plain.rgb, plain.valid), 400))
     save_rgb(PICS / "nuscenes_ipm_blend_lidar_masked.png",
              _small(_mosaic_rgb(fused.camera.ipm.rgb, fused.camera.ipm.valid), 400))
@@ -181,7 +181,8 @@ def real_keyframe(lines: list[str]) -> None:
     panel.append(colorize(gt.layers, gt.classes, gt.valid))
     save_rgb(PICS / "nuscenes_bev_camera_lidar_fused_map.png",
              np.hstack([np.kron(p, np.ones((2, 2, 1), np.uint8)) for p in panel]))
-    lines += ["Pictures (`eval/camera/`): `nuscenes_ipm_per_camera.png` (each camera's IPM, central 60 m),",
+    lines += ["Pictures (`eval/camera/`): `nuscenes_ipm_per_camera.png` (each camera's IPM, central 60 m,",
+              "no lidar masking),",
               "`nuscenes_ipm_blend_raw.png` (six cameras blended, no lidar), `nuscenes_ipm_blend_lidar_masked.png`",
               "(lidar-occupied cells and their shadows removed), `nuscenes_bev_camera_lidar_fused_map.png`",
               "(camera | lidar | fused | map).", ""]

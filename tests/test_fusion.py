@@ -94,3 +94,19 @@ def test_fused_iou_on_simulated_sample(simulated_sample):
     # the lidar masked the IPM: fewer camera pixels than without occupancy
     nomask = create("segmenter", "fusion", {"occupancy_mask": False}).run(inputs)
     assert out.camera.ipm.valid.sum() < nomask.camera.ipm.valid.sum()
+
+
+def test_camera_panels_for_bev_command(simulated_sample, tmp_path):
+    from bevclassic.camera import bev_panels, camera_panels
+
+    inputs, _ = simulated_sample
+    out = create("segmenter", "fusion").run(inputs)
+    pics = camera_panels(out.camera, lidar=out.lidar, fused=out.bev, size=200)
+    names = [c["name"] for c in inputs.sensors["cameras"]]
+    assert set(f"ipm_{n}" for n in names) <= set(pics)
+    for key in ("ipm_blend", "tophat", "camera_bev", "lidar_bev", "fused_bev", "side_by_side"):
+        assert pics[key].dtype == np.uint8 and pics[key].shape[2] == 3, key
+    assert pics["side_by_side"].shape[1] == 4 * (200 + 4)  # blend | camera | lidar | fused
+    files = bev_panels(inputs, tmp_path, args=None)
+    assert {p.name for p in files} == {f"camera_{k}.png" for k in pics}
+    assert all(p.is_file() for p in files)
