@@ -46,7 +46,9 @@ def ensure_dataset(root: Path, *, seed: int, samples: int, level: str) -> Path:
     meta = root / "synth.json"
     if meta.is_file():
         d = json.loads(meta.read_text())
-        if d.get("seed") == seed and d.get("samples") == samples and d.get("level") == level:
+        lv = d.get("level")
+        lv = lv.get("name") if isinstance(lv, dict) else lv
+        if d.get("seed") == seed and d.get("samples") == samples and lv == level:
             return root
     write_dataset(root, seed=seed, samples=samples, level=level, overwrite=True)
     return root

@@ -165,6 +165,21 @@ def test_grid_tokens_describe_each_cell_by_its_3x3_neighbourhood():
     np.testing.assert_array_equal(diff, expect)
 
 
+def test_pool_backbone_is_box_averages_at_stride_4():
+    from bevclassic.learned.nets import PoolBackbone
+
+    b = PoolBackbone(2)
+    x = torch.zeros(1, 2, 40, 40)
+    x[0, 0, 16:20, 16:20] = 1.0  # one 4 x 4 block = output pixel (4, 4) at stride 4
+    f = b(x)[0]
+    assert f.shape == (2 * 2 * 3, 10, 10)
+    assert float(f[0, 4, 4]) == pytest.approx(1.0) and float(f[0, 4, 5]) == 0.0   # 4 px box
+    # 8 px box around output (4, 5) spans columns 18..25: half the block
+    assert float(f[2, 4, 4]) == pytest.approx(16 / 64) and float(f[2, 4, 5]) == pytest.approx(8 / 64)
+    assert float(f[4, 4, 4]) == pytest.approx(16 / 256)                           # 16 px box
+    assert float(f[6, 4, 4]) == pytest.approx(math.log(1.01))                     # log features
+
+
 # -- training, model file, the registered retriever --------------------------------------------
 def test_training_decreases_the_loss_and_the_model_file_serves_the_retriever(tmp_path):
     from bevclassic.learned.train import TrainConfig, evaluate, train

@@ -23,8 +23,9 @@ def add_arguments(p):
     p.add_argument("--lr", type=float, default=None, help="peak learning rate (AdamW)")
     p.add_argument("--windows-per-sample", type=int, default=None,
                    help="random search windows drawn per sample and epoch (default 4)")
-    p.add_argument("--backbone", choices=("tiny", "dinov2"), default=None,
-                   help="frozen feature backbone (default tiny)")
+    p.add_argument("--backbone", choices=("tiny", "pool", "dinov2"), default=None,
+                   help="feature backbone: tiny CNN (default), pool (fixed multi-scale class "
+                        "fractions, no weights), dinov2 (local checkpoint, frozen)")
     p.add_argument("--backbone-weights", metavar="PATH",
                    help="local DINOv2 ViT/14 checkpoint (for --backbone dinov2; nothing is downloaded)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

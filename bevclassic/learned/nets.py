@@ -29,7 +29,7 @@ torch = require("torch")
 nn = torch.nn
 F = torch.nn.functional
 
-__all__ = ["ModelConfig", "Backbone", "TinyCNN", "DinoV2Backbone", "build_backbone",
+__all__ = ["ModelConfig", "Backbone", "TinyCNN", "PoolBackbone", "DinoV2Backbone", "build_backbone",
            "CrossAttentionRetriever", "retrieval_loss", "soft_target"]
 
 
@@ -39,7 +39,8 @@ class ModelConfig:
 
     Attributes
     ----------
-    backbone : "tiny" (a small CNN, CPU-friendly) or "dinov2" (ViT/14 from ``backbone_weights``)
+    backbone : "tiny" (a small CNN, CPU-friendly), "pool" (fixed multi-scale class fractions,
+        no weights) or "dinov2" (ViT/14 from ``backbone_weights``)
     backbone_weights : local DINOv2 checkpoint path (``backbone="dinov2"`` only)
     train_backbone : fine-tune the backbone too (the paper keeps it frozen)
     resolution : metres per input pixel of both query and map
@@ -51,7 +52,7 @@ class ModelConfig:
     seed : initialisation seed (the frozen tiny CNN's weights depend on it)
     """
 
-    backbone: Literal["tiny", "dinov2"] = "tiny"
+    backbone: Literal["tiny", "pool", "dinov2"] = "tiny"
     backbone_weights: str = ""
     train_backbone: bool = False
     resolution: float = 2.0
@@ -100,6 +101,34 @@ class TinyCNN(Backbone):
         return self.net(x)
 
 
+class PoolBackbone(Backbone):
+    """Fixed multi-scale class fractions: box averages of every input channel over 4, 8 and
+    16 px squares centred on each output pixel (output stride 4), plus their logarithms.
+
+    No weights at all, nearly rotation-invariant (a rotated query gives nearly the same
+    features at the rotated places), and cheap: a sensible frozen backbone for small
+    synthetic training sets, where a CNN learnt from scratch does not reach a rotation-
+    invariant description in minutes.
+    """
+
+    SCALES = (4, 8, 16)
+
+    def __init__(self, in_channels: int):
+        super().__init__()
+        self.out_channels = 2 * in_channels * len(self.SCALES)
+
+    def forward(self, x):
+        h, w = (x.shape[-2] + 3) // 4, (x.shape[-1] + 3) // 4
+        feats = []
+        for k in self.SCALES:
+            # pad so that output pixel i is centred on input pixels 4i .. 4i+3
+            pad = (k - 4) // 2
+            p = F.avg_pool2d(F.pad(x, (pad, pad + 3, pad, pad + 3)), k, stride=4)
+            feats.append(p[..., :h, :w])
+        f = torch.cat(feats, 1)
+        return torch.cat([f, torch.log(f + 0.01)], 1)
+
+
 class DinoV2Backbone(Backbone):
     """DINOv2 ViT/14 on a colour rendering of the class stack (what the network was trained on).
 
@@ -135,6 +164,8 @@ class DinoV2Backbone(Backbone):
 
 
 def build_backbone(cfg: ModelConfig, classes) -> Backbone:
+    if cfg.backbone == "pool":
+        return PoolBackbone(len(classes) + 1)
     if cfg.backbone == "tiny":
         g = torch.random.fork_rng()
         with g:
