@@ -107,9 +107,11 @@ def run_task(task) -> list[dict]:
     from bevclassic.stages import Candidate
 
     cv2.setNumThreads(1)
-    level, indices, aligners, conditions, retriever = task
+    level, indices, aligners, conditions, retriever, features_end = task
     out = []
     for i in indices:
+        if i >= features_end:
+            aligners = tuple(a for a in aligners if parse_aligner(a)[0] not in SEEDLESS)
         pose, window, grid, query, hyp = make_sample(level, i)
         true_cell = grid.cell_of(pose.xy)
         cands = {}
@@ -137,7 +139,11 @@ def run_task(task) -> list[dict]:
                     out.append(rec)
                     continue
                 al = _stage("aligner", spec)
-                if spec == "ecc" and (cond, "correlation") in done:
+                seedless = parse_aligner(spec)[0] in SEEDLESS
+                if seedless and cond == "e2e" and cand.cell == true_cell and ("block", spec) in done:
+                    # same cell, and the hypothesis is ignored: the block answer, recomputed
+                    a, ms = done[("block", spec)]
+                elif spec == "ecc" and (cond, "correlation") in done:
                     # ecc = the default correlation aligner + ECC: reuse the correlation answer
                     seed, seed_ms = done[(cond, "correlation")]
                     t = time.process_time()
@@ -229,7 +235,8 @@ def render(rows: dict, args, wall_s: float) -> str:
              f"N(0, {SEED_SIGMA_DEG:g} deg); `e2e` = the `{args.retriever}` retriever's top cell and its "
              "hypotheses. ms = fine stage only, `time.process_time()` on one core (the machine is shared: "
              "noisy). A declined answer is a miss. Feature aligners ignore pose hypotheses, so they "
-             "have no `seeded` rows (they would repeat `block`).", "",
+             "have no `seeded` rows (they would repeat `block`); their `e2e` answer is the `block` one "
+             "whenever the coarse top cell is the true cell (recomputed only otherwise).", "",
              "Paper (BEVMapMatch, nuScenes, learned matcher on predicted BEV): R@1m 38.5-39.8 %, "
              "R@2m 52-54 %.", ""]
     head = ("| level | condition | aligner | n | R@1m | R@2m | R@5m | R@10m | H@1° | H@3° | H@5° | "
@@ -261,6 +268,8 @@ def main(argv=None) -> int:
     p.add_argument("--aligners", nargs="+", default=list(DEFAULT_ALIGNERS),
                    help="name or name:key=value,... (JSON values)")
     p.add_argument("--retriever", default="pyramid")
+    p.add_argument("--features-n", type=int, default=None,
+                   help="run the feature aligners on the first N queries per level only (default: all)")
     p.add_argument("--start", type=int, default=0, help="first sample index")
     p.add_argument("--workers", type=int, default=1, help="processes (at most 2 on the shared machine)")
     p.add_argument("--out", type=Path, default=None, help="markdown table to write")
@@ -278,6 +287,7 @@ def main(argv=None) -> int:
             print(f"e2e skipped: {e}", file=sys.stderr)
             args.conditions = [c for c in args.conditions if c != "e2e"]
     idx = list(range(args.start, args.start + args.n))
+    features_n = args.n if args.features_n is None else min(args.n, args.features_n)
     # one task per (level, town): each worker builds a town once
     tasks = []
     for level in args.levels:
@@ -285,7 +295,7 @@ def main(argv=None) -> int:
             chunk = [i for i in idx if i // QUERIES_PER_TOWN == t]
             for s in range(0, len(chunk), 10):
                 tasks.append((level, chunk[s:s + 10], tuple(args.aligners), tuple(args.conditions),
-                              args.retriever))
+                              args.retriever, args.start + features_n))
     # interleave the levels so that a partial run covers all of them
     tasks.sort(key=lambda t: (t[1][0], LEVELS.index(t[0])))
     t0 = time.time()
