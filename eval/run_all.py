@@ -118,6 +118,9 @@ def run_pipeline(work: Path, *, samples: int, seed: int, workers: int, preset: s
         mono = all(b >= a for a, b in zip(r1, r1[1:]))
         verdicts.append((level, r1, t1, mono))
         sections.append(f"### {level}\n\n{table}")
+        if level == "hard":
+            for split in ("night", "rain"):
+                sections.append(f"### hard, {split} samples only\n\n{compare_table(rows, split=split)}")
     cmd = (f".venv/bin/python eval/run_all.py --only pipeline --samples {samples} --seed {seed} "
            f"--workers {workers} --preset {preset}")
     lines = ["# Pipeline: synthetic towns, levels x frames", "",
