@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--history-maps", nargs="*", default=["nuscenes-onenorth", "nuscenes-hollandvillage"],
                     help="maps that also get a noisy dataset with history, evaluated at frames 1 and K")
     ap.add_argument("--history-frames", type=int, default=4, help="K for --history-maps (default 4)")
+    ap.add_argument("--extra-runs", nargs="*", default=[], metavar="PRESET/LEVEL/MAP",
+                    help="single extra runs, e.g. accurate/noisy/nuscenes-hollandvillage")
     args = ap.parse_args(argv)
     data = Path(args.data)
     if args.localize:
@@ -243,6 +245,24 @@ def localize(args, data: Path) -> int:
                              *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
                              "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
                 print(" | ".join(rows[-1]), flush=True)
+    for spec in args.extra_runs:
+        try:
+            preset, level, name = spec.split("/")
+            label, cfg = resolve(preset)
+            from bevclassic.localizer import Localizer, LocalizerConfig
+            Localizer(LocalizerConfig.from_mapping(cfg).to_mapping())
+        except Exception as e:  # noqa: BLE001 - bad spec or a preset whose stages have not landed
+            notes.append(f"extra run `{spec}` not run: {e}")
+            continue
+        ds = _build(name, level, data, work, args.samples)
+        run = evaluate(ds, work / "runs" / f"{name}_{level}_{preset}", cfg, label=label, plots=False)
+        o = run.metrics["splits"]["overall"]
+        t = run.metrics.get("timing") or {}
+        pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+        rows.append((name, level, preset, str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
+                     *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
+                     "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
+        print(" | ".join(rows[-1]), flush=True)
     hist_rows = []
     ran = [p for p in args.presets if not any(n.startswith(f"preset `{p}`") for n in notes)]
     K = args.history_frames
@@ -261,7 +281,7 @@ def localize(args, data: Path) -> int:
     cmd = ".venv/bin/python eval/bench_realmaps.py --localize --presets " + " ".join(args.presets) + \
         f" --samples {args.samples} --levels " + " ".join(args.levels) + \
         (" --history-maps " + " ".join(args.history_maps) + f" --history-frames {K}" if args.history_maps
-         else " --history-maps")
+         else " --history-maps") + (" --extra-runs " + " ".join(args.extra_runs) if args.extra_runs else "")
     lines = ["# Localization on real maps (from-map datasets) beside synthetic towns and the paper", "",
              f"Command: `{cmd}` (datasets and runs under `runs/realmaps`, resumable). Each dataset: "
              f"{args.samples} samples by the paper's protocol (pose on the drivable area heading along the road, "
