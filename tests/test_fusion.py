@@ -110,3 +110,12 @@ def test_camera_panels_for_bev_command(simulated_sample, tmp_path):
     files = bev_panels(inputs, tmp_path, args=None)
     assert {p.name for p in files} == {f"camera_{k}.png" for k in pics}
     assert all(p.is_file() for p in files)
+
+
+def test_min_support_keeps_a_distrusted_sensor_from_deciding_alone():
+    lidar = _raster(1.0, slice(0, 2))
+    camera = _raster(0.0, slice(1, 4))
+    w = SensorWeights(lidar=ClassWeights(), camera=ClassWeights(*([0.2] * 6)))
+    out = fuse_evidence({"lidar": lidar, "camera": camera}, w, min_support=0.3)
+    assert out.valid[:, :2].all() and not out.valid[:, 2:].any()
+    np.testing.assert_allclose(out.layer("divider")[:, 1], 1.0 / 1.2)

@@ -55,6 +55,8 @@ class IPMConfig:
     shadow_step_m : sampling step along camera rays when casting shadows.
     occupied_dilate_px : grow occupied cells by this many query pixels (a sparse lidar
         leaves gaps between the returns of one car or wall).
+    min_luminance : image regions darker than this (mean RGB in [0, 1], smoothed over a
+        few pixels) are not observed: at night only lit ground carries information.
     """
 
     max_range_m: float = 35.0
@@ -73,6 +75,7 @@ class IPMConfig:
     ego_height_m: float = 0.9
     shadow_step_m: float = 0.5
     occupied_dilate_px: int = 1
+    min_luminance: float = 0.05
 
     def __post_init__(self):
         if self.max_range_m <= 0 or self.fine_factor < 1 or self.shadow_step_m <= 0:
@@ -212,6 +215,10 @@ def warp_camera(image: np.ndarray, camera: Camera, frame: EgoFrame, *,
     mx = np.where(ok, uv[..., 0], -10).astype(np.float32)
     my = np.where(ok, uv[..., 1], -10).astype(np.float32)
     rgb = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if config.min_luminance > 0:
+        lum = cv2.GaussianBlur(np.ascontiguousarray(src.mean(axis=-1)), (0, 0), 3.0)
+        ok &= cv2.remap(lum, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=0) >= config.min_luminance
     rgb[~ok] = 0.0
     # weight: prefer close ground seen near the optical axis, fade out at the image border
     ray = pts - camera.position

@@ -8,8 +8,9 @@ that observed the pixel::
     e_c = sum_s w[ctx][s][c] * v_s * e_s,c / sum_s w[ctx][s][c] * v_s
 
 with the weight table ``w`` chosen by the sample's context (``day``, ``night``,
-``rain``, ``night_rain``). A pixel is valid where any sensor with a non-zero
-weight observed it. The lidar also helps the camera *before* fusion: its occupied
+``rain``, ``night_rain``). A class is decided at a pixel where the summed weight
+of the sensors that observed it reaches ``min_support`` (so a distrusted sensor
+alone decides nothing); the pixel is valid where some class is decided. The lidar also helps the camera *before* fusion: its occupied
 cells (and their shadows) are removed from the IPM, and its flat ground seeds the
 camera's road colour model.
 
@@ -101,7 +102,7 @@ def context_name(context: dict | None) -> str:
 
 
 def fuse_evidence(rasters: dict[str, BEVRaster], weights: SensorWeights, *,
-                  classes=CLASSES) -> BEVRaster:
+                  classes=CLASSES, min_support: float = 0.0) -> BEVRaster:
     """Weighted per-class mean of sensor evidence over the sensors that observed each pixel.
 
     Parameters
@@ -109,10 +110,12 @@ def fuse_evidence(rasters: dict[str, BEVRaster], weights: SensorWeights, *,
     rasters : {"lidar": BEVRaster, "camera": BEVRaster}, same frame; either may be absent.
     weights : SensorWeights of the sample's context.
     classes : output classes.
+    min_support : a class is decided at a pixel only where the summed weight of the
+        sensors observing it reaches this (a distrusted sensor alone decides nothing).
 
     Returns
     -------
-    BEVRaster with ``valid`` = observed by a sensor with a non-zero weight for some class.
+    BEVRaster with ``valid`` = some class reaches ``min_support`` (and a non-zero weight).
     """
     if not rasters:
         raise ValueError("fuse_evidence needs at least one sensor raster")
@@ -130,8 +133,9 @@ def fuse_evidence(rasters: dict[str, BEVRaster], weights: SensorWeights, *,
                 continue
             num[i] += w * v * r.layer(c)
             den[i] += w * v
-    layers = np.where(den > 0, num / np.maximum(den, 1e-12), 0.0).astype(np.float32)
-    valid = np.any(den > 0, axis=0)
+    supported = (den > 0) & (den >= min_support)
+    layers = np.where(supported, num / np.maximum(den, 1e-12), 0.0).astype(np.float32)
+    valid = np.any(supported, axis=0)
     return BEVRaster(layers, tuple(classes), frame, valid)
 
 
@@ -167,6 +171,9 @@ class FusionSegmenter:
         camera : options of the ``camera`` segmenter (also sets the canvas).
         occupancy_mask : remove lidar-occupied cells and their shadows from the IPM.
         lidar_seed : seed the camera's road colour model with the lidar's flat ground.
+        min_support : summed weight needed to decide a class at a pixel: with the default
+            night table the camera alone (weights 0.1-0.2) decides nothing where the lidar
+            did not look.
         """
 
         day: SensorWeights = field(default_factory=SensorWeights)
@@ -180,6 +187,7 @@ class FusionSegmenter:
         camera: CameraSegmenter.Config = field(default_factory=CameraSegmenter.Config)
         occupancy_mask: bool = True
         lidar_seed: bool = True
+        min_support: float = 0.3
 
     def __init__(self, config: "FusionSegmenter.Config"):
         self.config = config
@@ -225,7 +233,7 @@ class FusionSegmenter:
             cam = self.camera.run(inputs, obstacle_height=occ.obstacle_height if use_occ else None,
                                   obstacle_bottom=occ.obstacle_bottom if use_occ else None, seed=seed)
             rasters["camera"] = cam.bev
-        bev = fuse_evidence(rasters, weights)
+        bev = fuse_evidence(rasters, weights, min_support=self.config.min_support)
         return FusionOutput(bev, lidar_bev, cam, occ, ctx)
 
 
