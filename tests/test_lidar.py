@@ -247,8 +247,8 @@ def test_simulated_town_iou():
         pose = sample_drive_pose(town, rng)
         bev = lidar_bev(simulate_sweep(town, pose, rng=rng), frame=FRAME).raster
         ious.append(_iou_valid(bev, render_query(town.map, pose, FRAME), "drivable_area"))
-    # measured ~0.65-0.7 pooled on organic towns (eval/results/lidar.md); a regression guard
-    assert np.mean(ious) >= 0.5, ious
+    # measured ~0.8 pooled on organic towns (eval/results/lidar.md); a regression guard
+    assert np.mean(ious) >= 0.6, ious
 
 
 # --- CLI ------------------------------------------------------------------------------
@@ -281,9 +281,9 @@ def test_av2_real_sweep_drivable_iou_does_not_regress():
     out = lidar_bev(read_point_cloud(av2 / "derived" / f"{ts}.npz"), frame=FRAME)
     gt = render_vector_query(read_vector_map(next((av2 / "map").glob("log_map_archive_*.json"))), pose, FRAME)
     p, g = out.raster.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5
-    # measured 0.74 (valid) / 0.38 (full) / precision 0.97; prototype: 0.17
-    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.68
-    assert (p & g).sum() / max((p | g).sum(), 1) >= 0.33
+    # measured 0.94 (valid) / 0.36 (full) / precision 0.98; prototype: 0.17
+    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.85
+    assert (p & g).sum() / max((p | g).sum(), 1) >= 0.32
     assert (p & g).sum() / p.sum() >= 0.9
     # ground labels shipped with this sweep: our ground returns agree with them
     lab = np.load(av2 / "derived" / f"{ts}.npz")["is_ground"]
@@ -304,5 +304,5 @@ def test_nuscenes_keyframe_drivable_iou_does_not_regress():
     pose = Pose2D.from_matrix(np.asarray(calib["ego2global"]))
     vmap = read_vector_map(nus / "maps" / "onenorth_drivable_area.json", "geojson", default_class="drivable_area")
     gt = render_vector_query(vmap, pose, FRAME)
-    # measured 0.73 (valid), precision 0.86
-    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.65
+    # measured 0.87 (valid), precision 0.91
+    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.8

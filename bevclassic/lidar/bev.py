@@ -45,8 +45,6 @@ class LidarBEVConfig:
     min_range_m: float = 2.5
     #: |height above ground| of a ground return, metres
     ground_tol_m: float = 0.12
-    #: |height above the road-level surface| of a road return, metres
-    road_tol_m: float = 0.06
     #: half-width of the vehicle's lane whose returns give the starting road level, metres
     lane_half_width_m: float = 1.0
     #: marches: the second and later ones measure levels against a surface fitted to the
@@ -85,16 +83,17 @@ class LidarBEVConfig:
     curb_link_m: float = 6.0
     #: walkway is searched this far behind a curb, metres
     walkway_max_width_m: float = 6.0
-    #: walkway ground lies this much above the road level behind the curb, metres
-    walkway_min_rise_m: float = 0.04
+    #: raised ground is observed (valid, not road) this far behind its curb, metres
+    raised_known_m: float = 10.0
+    #: ground the march could not label (after an unexplained level jump) counts as observed
+    unlabelled_known: bool = False
+    #: raised ground more than this above the road level is not walkway (a wall foot, a ramp), metres
     walkway_max_rise_m: float = 0.45
     #: where the surface changes in a gap between rings, it changes at most this far from a return
     max_fill_m: float = 1.0
     #: two returns on the same surface farther apart than this (along a ray) do not vouch
     #: for the cells between them, metres
     max_gap_m: float = 12.0
-    #: azimuth median window (bins) that bridges rays cut short by a single spurious barrier
-    azimuth_median: int = 5
     #: radius (pixels) of the closing that fills small gaps of the road and validity masks
     close_px: int = 2
     #: sensor origin(s) in the ego frame when the cloud does not carry them, metres
@@ -358,8 +357,9 @@ def _march(level: np.ndarray, has_ground: np.ndarray, obst: np.ndarray, curb: np
     events = has_ground | obst | curb
     max_fill = max(1, int(round(cfg.max_fill_m / step)))
     walk_bins = int(round(cfg.walkway_max_width_m / step))
+    known_bins = int(round(cfg.raised_known_m / step))
     max_gap = max(1, int(round(cfg.max_gap_m / step)))
-    tol0, drift, max_rise = cfg.road_tol_m, cfg.level_drift_per_m, cfg.walkway_max_rise_m
+    drift, max_rise = cfg.level_drift_per_m, cfg.walkway_max_rise_m
     drift_max = cfg.level_drift_max_m
     step0 = cfg.curb_step_m
     # the surface level follows slowly, so a curb sampled as a ramp of small steps (near
@@ -377,13 +377,20 @@ def _march(level: np.ndarray, has_ground: np.ndarray, obst: np.ndarray, curb: np
         def fill(lo, hi, st):
             if hi < lo:
                 return
-            krow[lo:hi + 1] = True
             if st == _ROAD:
                 rrow[lo:hi + 1] = True
+                krow[lo:hi + 1] = True
             elif st == _RAISED:
                 top = min(hi, raised_from + walk_bins)
                 if top >= lo:
                     wrow[lo:top + 1] = True
+                # raised ground far behind its curb may be anything (a verge, a lot, another
+                # street on a slope): known only near the curb
+                top = min(hi, raised_from + known_bins)
+                if top >= lo:
+                    krow[lo:top + 1] = True
+            elif cfg.unlabelled_known:
+                krow[lo:hi + 1] = True
 
         for i in bins:
             if o_row[i]:
@@ -460,7 +467,6 @@ xyz: np.ndarray, hgt: np.ndarray, hroad: np.ndarray, is_curb_point: np.ndarray,
     dy = xyz[:, 1] - origin_xy[1]
     r = np.hypot(dx, dy)
     keep = (r >= cfg.min_range_m) & (r < cfg.max_range_m)
-    keep_full = keep
     a_bin = (np.floor((np.arctan2(dy, dx) + np.pi) / (2 * np.pi) * na).astype(int)) % na
     r_bin = np.floor(r / cfg.range_step_m).astype(int)
     a_bin, r_bin, h, hr = a_bin[keep], r_bin[keep], hgt[keep], hroad[keep]
@@ -468,17 +474,11 @@ xyz: np.ndarray, hgt: np.ndarray, hroad: np.ndarray, is_curb_point: np.ndarray,
     flat = a_bin * nr + r_bin
     n = na * nr
     is_obst = (h > cfg.obstacle_min_m) & (h < cfg.obstacle_max_m)
-    is_roadlvl = (np.abs(hr) < cfg.road_tol_m) & ~is_obst
-    is_raised = (hr >= cfg.road_tol_m) & (hr < cfg.walkway_max_rise_m) & ~is_obst
-    is_low = h < cfg.obstacle_max_m
 
     def count(mask):
         return np.bincount(flat[mask], minlength=n).reshape(na, nr)
 
-    roadc = count(is_roadlvl)
-    raisedc = count(is_raised)
     obstc = count(is_obst)
-    lowc = count(is_low)
     curbc = count(curb_pt & ~is_obst)
     if curb_cells is not None:
         ac = (np.arange(na) + 0.5) / na * 2 * np.pi - np.pi
@@ -491,7 +491,6 @@ xyz: np.ndarray, hgt: np.ndarray, hroad: np.ndarray, is_curb_point: np.ndarray,
         on = np.zeros((na, nr), bool)
         on[okb] = curb_cells[rcb[..., 0][okb], rcb[..., 1][okb]]
         curbc = curbc + on
-    groundc = roadc + raisedc
     # mean road-relative level of the ground-ish returns of every bin
     gsel = (hr > -0.3) & (hr < cfg.walkway_max_rise_m) & ~is_obst
     gcnt = count(gsel)
@@ -503,7 +502,7 @@ xyz: np.ndarray, hgt: np.ndarray, hroad: np.ndarray, is_curb_point: np.ndarray,
     curb = curbc > 0
 
     # the road level starts at the vehicle's own lane: returns just ahead of and behind it
-    lane = ((np.abs(dy) < cfg.lane_half_width_m) & (np.abs(dx) < cfg.min_range_m + 8.0) & keep_full
+    lane = ((np.abs(dy) < cfg.lane_half_width_m) & (np.abs(dx) < cfg.min_range_m + 8.0) & keep
             & (np.abs(hgt) < 0.25))
     init = float(np.median(hroad[lane])) if lane.sum() >= 5 else 0.0
     road, walkway, known = _march(level, gcnt > 0, obst, curb, init, cfg)
