@@ -1,4 +1,4 @@
-"""Benchmark: train the learned retriever (tiny CNN, CPU, one thread) on synthetic towns and
+"""Benchmark: train the learned retriever (CPU, one thread) on synthetic towns and
 score it on a held-out town beside the classical retrievers.
 
 Writes ``eval/results/learned.md`` (with the command that reproduces it). Needs torch.
@@ -117,8 +117,8 @@ def main(argv=None) -> int:
 
     cmd = "python eval/bench_learned.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     m = config.model
-    lines = [
-        "# Learned cross-attention retriever (tiny CNN backbone, CPU)",
+    lines: list[str] = [
+        f"# Learned cross-attention retriever (`{config.model.backbone}` backbone, CPU)",
         "",
         f"Command: `{cmd.strip()}` (torch {torch.__version__}, one thread, {platform.machine()}; "
         f"the machine was shared with other jobs, so wall times are pessimistic: "
