@@ -47,6 +47,8 @@ NUS = DATA / "nuscenes-onenorth-0061"
 PIC = REPO / "eval" / "lidar"
 FRAME = EgoFrame.square(100.0, 0.5)
 EVAL_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
+#: the Argoverse 2 map has no walkway, stop-line or carpark layer: the query's are not compared
+AV2_MAP_CLASSES = ("drivable_area", "ped_crossing", "divider")
 
 
 # --------------------------------------------------------------------------------------
@@ -68,6 +70,15 @@ def overlay(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 def side_by_side(*imgs: np.ndarray) -> np.ndarray:
     return np.concatenate([np.pad(i, ((2, 2), (2, 2), (0, 0)), constant_values=255) for i in imgs], 1)
+
+
+def only_classes(bev: BEVRaster, keep) -> BEVRaster:
+    """The raster with the layers of classes the map source does not have emptied."""
+    layers = bev.layers.copy()
+    for i, c in enumerate(bev.classes):
+        if c not in keep:
+            layers[i] = 0.0
+    return BEVRaster(layers, bev.classes, bev.frame, bev.valid)
 
 
 def localize_query(query: BEVRaster, vmap_window, grid, localizer):
@@ -225,7 +236,7 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
             window = perturbed_window(pose.xy, rng, map_bounds=b)
             mr = rasterize(vmap, MapFrame(window, 0.5))
             grid = SearchGrid(mr.frame.bounds, 10)
-            res = localize_query(bev.with_classes(mr.classes), mr, grid, loc)
+            res = localize_query(only_classes(bev, AV2_MAP_CLASSES).with_classes(mr.classes), mr, grid, loc)
             if res.ok and res.pose is not None:
                 errs.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw)))))
             else:
@@ -331,7 +342,8 @@ def main(argv=None) -> int:
         if n_win:
             lines += ["", f"Localization of each input in {n_win} windows of 500 m around perturbed positions "
                           "(paper rule, no prior; AV2 map rasterized over each window, empty outside the "
-                          "mapped area; localizer defaults). Goal: <= 2 m and <= 2 deg.", "",
+                          "mapped area; localizer defaults; the query's walkway layer is emptied since the map has "
+                          "none). Goal: <= 2 m and <= 2 deg.", "",
                       "| input | windows | median error m | median heading error deg | within 2 m & 2 deg | R@5m |",
                       "|---|---|---|---|---|---|"]
             for r in loc_rows:

@@ -2,19 +2,27 @@
 
 Pipeline of :func:`lidar_bev`:
 
-1. Ground surface (:mod:`.ground`), height of every point above it.
+1. Ground surface (:mod:`.ground`): coarse RANSAC plane, then a robust smooth height
+   surface on 2 m cells; every point gets its height above it (obstacles: 0.3-2.5 m).
+   The *level* of ground returns is measured against a strongly smoothed copy
+   (8 m), which removes slopes and crests but keeps curb steps.
 2. Per-cell statistics on the ego canvas: point count, min/max height above ground,
-   mean intensity, ground-return count.
-3. Barriers: obstacle cells (returns 0.3-2.5 m above the ground) and curb cells (a
-   height step of a curb's size inside a cell or between neighbouring cells).
-4. A polar sweep per sensor origin (:func:`polar_labels`): along every azimuth the road
-   runs from the vehicle to the last ground return before the first barrier, so the
-   cells between two sparse rings along the same azimuth are road when nothing stands
-   between them; behind a curb, flat ground a curb's height above the road is walkway;
-   cells a ray reached or crossed at low height are *valid* (observed), obstacle
-   shadows are not.
+   mean intensity, ground-return count, paint score.
+3. Curbs: height steps of a curb's size between neighbouring returns of the same laser
+   ring (a ring crossing a curb jumps radially, so the two sides are metres apart in
+   the grid but neighbours along the ring), joined into curb lines across rings, plus
+   in-cell / neighbour-cell steps.
+4. A polar march per sensor origin (:func:`polar_labels`, :func:`_march`): along every
+   azimuth the ground level is tracked outwards from the vehicle's own lane; between
+   two returns on the same surface every cell is that surface (the fill between
+   sparse rings), a rise of a curb's height leaves the road for raised ground
+   (walkway near the curb), a clear drop comes back to road, an obstacle ends the ray.
+   Only what the march can vouch for is *valid*: road, raised ground near its curb,
+   the feet of obstacles; shadows, long ambiguous gaps and ground after unexplained
+   level jumps stay unknown, so the matcher ignores them.
 5. Painted markings (:mod:`.markings`) from ground-return intensity normalized per
-   laser and range: dividers, crossings, stop lines.
+   laser and range: dividers (long thin lines), crossings (stripes), stop lines
+   (transverse bars).
 """
 from __future__ import annotations
 
