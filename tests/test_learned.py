@@ -287,3 +287,22 @@ def test_dinov2_backbone_loads_a_local_checkpoint_and_is_not_copied_into_the_mod
     with pytest.raises(InputError, match="checkpoint not found"):
         load_model(path)
     assert load_model(path, backbone_weights=str(moved)).cfg.backbone_weights == str(moved)
+
+
+def test_train_retriever_cli_prints_the_loss_per_epoch_and_saves_a_usable_model(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    _dataset(tmp_path / "train", seed=2, n=6)
+    _dataset(tmp_path / "val", seed=3, n=4)
+    model = tmp_path / "m.pt"
+    code = main(["train-retriever", str(tmp_path / "train"), "--out", str(model), "--epochs", "2",
+                 "--val", str(tmp_path / "val"), "--quiet", "--set", "model.resolution=4",
+                 "--set", "model.query_size_m=40", "--set", "model.cells=4", "--set", "model.dim=32"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert out.count("loss ") >= 2 and "epoch   2" in out and "val loss" in out
+    assert f"--set retriever.options.model={model}" in out
+    loaded = load_model(model)
+    assert loaded.cfg.cells == 4 and len(loaded.meta["history"]) == 2
+    assert main(["train-retriever", str(tmp_path / "train"), "--out", str(model), "--set", "model.dimm=3"]) == 1
+    assert "unknown key 'dimm'" in capsys.readouterr().err
