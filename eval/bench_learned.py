@@ -37,7 +37,51 @@ def parse_args(argv=None):
     p.add_argument("--classical-limit", type=int, default=100, help="held-out samples for classical ones")
     p.add_argument("--model", default=None, help="also save the trained model here")
     p.add_argument("--out", default=str(REPO / "eval" / "results" / "learned.md"))
+    p.add_argument("--pipeline-only", action="store_true",
+                   help="no training: run `bevclassic eval` with --model (preset learned) and preset "
+                        "fast on the first --pipeline-limit held-out samples, write --out")
+    p.add_argument("--pipeline-limit", type=int, default=40)
     return p.parse_args(argv)
+
+
+def pipeline_table(args, argv) -> int:
+    """End-to-end: the learned preset with a trained model vs the default classical preset."""
+    import subprocess
+    import tempfile
+
+    if not args.model or not Path(args.model).is_file():
+        print("--pipeline-only needs --model MODEL (a trained model file)", file=sys.stderr)
+        return 2
+    test_dir = ensure_dataset(Path(args.data) / f"test_{args.test_seed}", seed=args.test_seed,
+                              samples=args.test_samples, level=args.level)
+    rows = []
+    cmds = []
+    for preset, extra in (("learned", ["--set", f"retriever.options.model={args.model}",
+                                       "--set", "retriever.options.threads=1"]), ("fast", [])):
+        run = Path(tempfile.mkdtemp(prefix=f"bench_learned_{preset}_"))
+        cmd = [sys.executable, "-m", "bevclassic", "eval", str(test_dir), "--out", str(run), "--preset", preset,
+               "--limit", str(args.pipeline_limit), "--quiet", "--no-plots", *extra]
+        cmds.append("bevclassic " + " ".join(shlex.quote(c) for c in cmd[3:]))
+        subprocess.run(cmd, check=True, cwd=REPO)
+        m = json.loads((run / "metrics.json").read_text())["splits"]["overall"]
+        rows.append((preset, m))
+        print(preset, {k: m[k] for k in ("n", "top1x1", "top3x3")}, m["recall_m"], flush=True)
+    cmd = "python eval/bench_learned.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    lines = ["# Learned retriever end to end (preset `learned` vs the default `fast`)", "",
+             f"Command: `{cmd.strip()}`, which runs:", ""]
+    lines += [f"    {c}" for c in cmds]
+    lines += ["", f"Held-out synthetic town (seed {args.test_seed}, level `{args.level}`), first "
+              f"{args.pipeline_limit} samples; both presets align the top cell with the correlation aligner.", "",
+              "| preset | samples | top-1x1 | top-3x3 | R@1 m | R@2 m | R@5 m | median error (m) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for preset, m in rows:
+        r = m["recall_m"]
+        lines.append(f"| {preset} | {m['n']} | {m['top1x1']:.3f} | {m['top3x3']:.3f} | {r['1']:.3f} | "
+                     f"{r['2']:.3f} | {r['5']:.3f} | {m['median_error_m']:.1f} |")
+    out = Path(args.out)
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
+    return 0
 
 
 def ensure_dataset(root: Path, *, seed: int, samples: int, level: str) -> Path:
@@ -75,6 +119,8 @@ def classical_scores(name: str, dataset, limit: int) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.pipeline_only:
+        return pipeline_table(args, argv)
     import torch
 
     torch.set_num_threads(1)  # the benchmark machine is shared: one core

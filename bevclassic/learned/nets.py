@@ -16,7 +16,8 @@ The linear head reads the attention map as well as the attended values: the atte
 map says directly which cells the BEV tokens matched (the head starts as the identity on
 it), whereas reading *which* cell was attended out of a mix of values must be learnt.
 
-The backbone is frozen (the paper freezes DINOv2); everything after it is trained.
+The backbone is frozen (the paper freezes DINOv2; ``train_backbone`` fine-tunes the tiny
+CNN); everything after it is trained.
 """
 from __future__ import annotations
 
