@@ -241,6 +241,14 @@ def test_learned_retriever_config_errors_name_what_is_missing(tmp_path):
         registry.create("retriever", "learned", {"model": str(bogus)})
     with pytest.raises(ConfigError, match="unknown key 'modle'"):
         registry.create("retriever", "learned", {"modle": "x"})
+    # a model file whose weights no longer fit the architecture names the file
+    good = tmp_path / "good.pt"
+    save_model(good, CrossAttentionRetriever(SMALL, CLASSES))
+    ckpt = torch.load(good, weights_only=True)
+    ckpt["state_dict"]["head.weight"] = torch.zeros(16, 3)
+    torch.save(ckpt, tmp_path / "old.pt")
+    with pytest.raises(InputError, match="old.pt.*do not fit this version's architecture"):
+        registry.create("retriever", "learned", {"model": str(tmp_path / "old.pt")})
 
 
 # -- DINOv2 backbone from a local checkpoint ----------------------------------------------------

@@ -325,7 +325,11 @@ def model_from_checkpoint(ckpt: dict, *, backbone_weights: str = "") -> CrossAtt
         cfg = dataclasses.replace(cfg, backbone_weights=backbone_weights)
     model = CrossAttentionRetriever(cfg, ckpt["classes"])
     strict = not (cfg.backbone == "dinov2" and not cfg.train_backbone)
-    missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    except RuntimeError as exc:
+        raise ValueError("the weights do not fit this version's architecture (a model written by "
+                         f"another bevclassic version? retrain it): {str(exc).splitlines()[-1].strip()}") from None
     if unexpected or (strict and missing) or any(not k.startswith("backbone.") for k in missing):
         raise ValueError(f"model weights do not fit the saved config (missing {missing[:5]}, "
                          f"unexpected {unexpected[:5]})")
