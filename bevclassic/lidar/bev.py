@@ -102,6 +102,9 @@ class LidarBEVConfig:
     #: two returns on the same surface farther apart than this (along a ray) do not vouch
     #: for the cells between them, metres
     max_gap_m: float = 12.0
+    #: cells with returns both low (obstacle band) and above it are walls: valid, not road
+    walls_valid: bool = False
+    wall_max_m: float = 8.0
     #: radius (pixels) of the closing that fills small gaps of the road and validity masks
     close_px: int = 2
     #: sensor origin(s) in the ego frame when the cloud does not carry them, metres
@@ -627,6 +630,14 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
         road = (road_c & valid & ~obstacle) | road
         walk = cv2.morphologyEx(walk.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool) & valid
     walk &= ~road
+    if cfg.walls_valid:
+        # tall vertical structure (walls, building fronts, poles): certainly not drivable,
+        # and it outlines the street for the matcher
+        low_n = np.bincount(flat[obst_pts], minlength=H * W)
+        tall_pts = inside & (hgt >= cfg.obstacle_max_m) & (hgt < cfg.wall_max_m)
+        tall_n = np.bincount(flat[tall_pts], minlength=H * W)
+        wall = ((low_n >= 2) & (tall_n >= 2)).reshape(H, W) & ~road
+        valid = valid | wall
 
     paint_score = normalize_intensity(cloud, hgt, is_ground, cfg=cfg.markings)
     stats = _cell_stats(frame, cloud, hgt, ground, is_ground, paint_score)
