@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--history-maps", nargs="*", default=["nuscenes-onenorth", "nuscenes-hollandvillage"],
                     help="maps that also get a noisy dataset with history, evaluated at frames 1 and K")
     ap.add_argument("--history-frames", type=int, default=4, help="K for --history-maps (default 4)")
+    ap.add_argument("--history-samples", type=int, default=None, help="samples of the history datasets "
+                    "(default: --samples)")
     ap.add_argument("--extra-runs", nargs="*", default=[], metavar="PRESET/LEVEL/MAP",
                     help="single extra runs, e.g. accurate/noisy/nuscenes-hollandvillage")
     args = ap.parse_args(argv)
@@ -267,7 +269,7 @@ def localize(args, data: Path) -> int:
     ran = [p for p in args.presets if not any(n.startswith(f"preset `{p}`") for n in notes)]
     K = args.history_frames
     for name in (args.history_maps if ran else []):
-        ds = _build(name, "noisy", data, work, args.samples, frames=K)
+        ds = _build(name, "noisy", data, work, args.history_samples or args.samples, frames=K)
         for k in (1, K):
             label, cfg = resolve(ran[0], {"frames": k})
             run = evaluate(ds, work / "runs" / f"{name}_noisy_f{K}_{ran[0]}_k{k}", cfg, label=label, plots=False)
@@ -280,7 +282,8 @@ def localize(args, data: Path) -> int:
             print(" | ".join(hist_rows[-1]), flush=True)
     cmd = ".venv/bin/python eval/bench_realmaps.py --localize --presets " + " ".join(args.presets) + \
         f" --samples {args.samples} --levels " + " ".join(args.levels) + \
-        (" --history-maps " + " ".join(args.history_maps) + f" --history-frames {K}" if args.history_maps
+        (" --history-maps " + " ".join(args.history_maps) + f" --history-frames {K}"
+         + (f" --history-samples {args.history_samples}" if args.history_samples else "") if args.history_maps
          else " --history-maps") + (" --extra-runs " + " ".join(args.extra_runs) if args.extra_runs else "")
     lines = ["# Localization on real maps (from-map datasets) beside synthetic towns and the paper", "",
              f"Command: `{cmd}` (datasets and runs under `runs/realmaps`, resumable). Each dataset: "
