@@ -30,14 +30,12 @@ class MarkingConfig:
     #: range bins of the per-laser normalisation, metres
     range_bin_m: float = 5.0
     #: a ground return this many robust sigmas above its laser/range median is paint
-    paint_sigma: float = 3.0
+    paint_sigma: float = 6.0
     #: ... and at least this many times the median intensity
-    paint_ratio: float = 1.6
+    paint_ratio: float = 3.0
     #: paint is searched this far (pixels) around the road found by the geometry, which
     #: misses some road (markings are on the road, not on sidewalks far from it)
     road_margin_px: int = 2
-    #: a cell is paint when this fraction of its ground returns are paint
-    cell_fraction: float = 0.34
     #: dense-paint window (pixels) and density for crossings
     crossing_window_px: int = 7
     crossing_density: float = 0.3
