@@ -27,11 +27,11 @@ rain     geometry 1.0; paint 0.15 (wet    markings 0.5, road 0.5 (haze, glare)
          road: damped, dropped returns)
 ======== ================================ ====================================
 
-Equal lidar and camera marking weights by day make a painted class the union of
-the two sensors' confident detections (one sensor at 1, the other at 0 gives
-exactly 0.5, the raster threshold); the paint classes are thin and each sensor
-misses different parts of them, so recall wins over a veto. Measured with
-``eval/bench_camera.py`` (``eval/results/camera.md``).
+With ``min_support = 0.3`` the night camera (weights 0.1-0.2) never decides a
+pixel alone. Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``):
+on simulated towns the fused road surface beats both sensors by day and in rain
+and equals the lidar at night; the thin paint classes stay weak for every source
+(IoU < 0.1 at 0.5 m/px) and the weighted mean does not improve them.
 
 Change any entry by name, e.g. ``--set segmenter.night.camera.divider=0.5``.
 """
