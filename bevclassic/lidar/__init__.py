@@ -16,22 +16,22 @@ from .io import LIDAR_FORMATS, PointCloud, guess_format, read_point_cloud
 from .ground import GroundConfig, GroundModel, estimate_ground
 from .markings import MarkingConfig, Markings
 from .bev import CellStats, LidarBEV, LidarBEVConfig, lidar_bev
+# imported eagerly: the function shares its name with its module, and a lazy attribute
+# would be shadowed by the submodule once anything imports ``bevclassic.lidar.accumulate``
+from .accumulate import accumulate
 
 __all__ = [
     "LIDAR_FORMATS", "PointCloud", "guess_format", "read_point_cloud",
     "GroundConfig", "GroundModel", "estimate_ground",
     "MarkingConfig", "Markings",
     "CellStats", "LidarBEV", "LidarBEVConfig", "lidar_bev",
-    "accumulate", "simulate_sweep", "SimLidarConfig",
+    "accumulate", "simulate_sweep", "SimLidarConfig", "write_sensor_files",
 ]
 
 
 def __getattr__(name):
-    # accumulate/simulate are imported on first use so the package import stays light
-    if name == "accumulate":
-        from .accumulate import accumulate
-        return accumulate
-    if name in ("simulate_sweep", "SimLidarConfig"):
+    # the simulator is imported on first use
+    if name in ("simulate_sweep", "SimLidarConfig", "write_sensor_files"):
         from . import simulate
         return getattr(simulate, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
