@@ -26,7 +26,8 @@ from bevclassic.raster import CLASSES, BEVRaster, MapRaster, render_query  # noq
 torch.set_num_threads(1)
 
 # a small model for fast tests: 4 m pixels, 40 m queries, a 4 x 4 grid
-SMALL = ModelConfig(resolution=4.0, query_size_m=40.0, dim=32, heads=8, cells=4, tiny_channels=16)
+SMALL = ModelConfig(backbone="tiny", resolution=4.0, query_size_m=40.0, dim=32, heads=8, cells=4,
+                    tiny_channels=16)
 
 
 def _town(seed: int, size: float = 200.0, res: float = 1.0) -> MapRaster:
@@ -148,7 +149,7 @@ def test_loss_is_the_papers_bce_plus_lambda_soft_cross_entropy():
 
 
 def test_grid_tokens_describe_each_cell_by_its_3x3_neighbourhood():
-    cfg = ModelConfig(resolution=2.0, dim=32, heads=8, cells=10, tiny_channels=16)
+    cfg = ModelConfig(backbone="tiny", resolution=2.0, dim=32, heads=8, cells=10, tiny_channels=16)
     net = CrossAttentionRetriever(cfg, CLASSES).eval()
     base = np.zeros((len(CLASSES) + 1, 250, 250), np.float32)
     base[-1] = 1.0

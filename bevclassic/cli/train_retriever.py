@@ -24,8 +24,8 @@ def add_arguments(p):
     p.add_argument("--windows-per-sample", type=int, default=None,
                    help="random search windows drawn per sample and epoch (default 4)")
     p.add_argument("--backbone", choices=("tiny", "pool", "dinov2"), default=None,
-                   help="feature backbone: tiny CNN (default), pool (fixed multi-scale class "
-                        "fractions, no weights), dinov2 (local checkpoint, frozen)")
+                   help="feature backbone: pool (default: fixed multi-scale class fractions, no "
+                        "weights), tiny (small CNN), dinov2 (local checkpoint, frozen)")
     p.add_argument("--backbone-weights", metavar="PATH",
                    help="local DINOv2 ViT/14 checkpoint (for --backbone dinov2; nothing is downloaded)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

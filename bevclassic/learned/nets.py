@@ -40,8 +40,9 @@ class ModelConfig:
 
     Attributes
     ----------
-    backbone : "tiny" (a small CNN, CPU-friendly), "pool" (fixed multi-scale class fractions,
-        no weights) or "dinov2" (ViT/14 from ``backbone_weights``)
+    backbone : "pool" (fixed multi-scale class fractions, no weights: the best on one CPU
+        core, see eval/results/learned.md), "tiny" (a small CNN; fine-tune it with
+        ``train_backbone``) or "dinov2" (ViT/14 from ``backbone_weights``)
     backbone_weights : local DINOv2 checkpoint path (``backbone="dinov2"`` only)
     train_backbone : fine-tune the backbone too (the paper keeps it frozen)
     resolution : metres per input pixel of both query and map
@@ -53,12 +54,12 @@ class ModelConfig:
     seed : initialisation seed (the frozen tiny CNN's weights depend on it)
     """
 
-    backbone: Literal["tiny", "pool", "dinov2"] = "tiny"
+    backbone: Literal["tiny", "pool", "dinov2"] = "pool"
     backbone_weights: str = ""
     train_backbone: bool = False
-    resolution: float = 2.0
+    resolution: float = 4.0
     query_size_m: float = 100.0
-    dim: int = 128
+    dim: int = 64
     heads: int = 8
     cells: int = 10
     tiny_channels: int = 64
