@@ -242,6 +242,23 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
             else:
                 errs.append((math.inf, math.inf))
         e = np.array(errs)
+        if label == configs[0][0] and n_windows:
+            # diagnostic: the map itself, seen through the lidar's validity mask
+            gq = only_classes(BEVRaster(gt.layers, gt.classes, gt.frame, gt.valid & bev.valid), AV2_MAP_CLASSES)
+            rng_d = np.random.default_rng(rng_seed)
+            d_err = []
+            for _ in range(n_windows):
+                b = (pose.x - 300.0, pose.y - 300.0, pose.x + 300.0, pose.y + 300.0)
+                mr = rasterize(vmap, MapFrame(perturbed_window(pose.xy, rng_d, map_bounds=b), 0.5))
+                res = localize_query(gq.with_classes(mr.classes), mr, SearchGrid(mr.frame.bounds, 10), loc)
+                d_err.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw))))
+                             if res.ok and res.pose is not None else (math.inf, math.inf))
+            d = np.array(d_err)
+            loc_rows.append({"config": "diagnostic: map at the true pose inside this sweep's validity mask",
+                             "n": len(d), "median_m": float(np.median(d[:, 0])),
+                             "median_deg": float(np.median(d[:, 1])),
+                             "ok_2m_2deg": int(np.sum((d[:, 0] <= 2) & (d[:, 1] <= 2))),
+                             "R@5m": float(np.mean(d[:, 0] <= 5))})
         loc_rows.append({"config": label, "n": len(e), "median_m": float(np.median(e[:, 0])),
                          "median_deg": float(np.median(e[:, 1])),
                          "ok_2m_2deg": int(np.sum((e[:, 0] <= 2) & (e[:, 1] <= 2))),
@@ -362,6 +379,22 @@ def main(argv=None) -> int:
                   f"{r['recall_valid']:.2f} | {r['area']:.0f} | {r['valid_area']:.0f} | {r['ms']:.0f} |", ""]
     else:
         lines += [f"nuScenes data not found at {NUS}: skipped.", ""]
+    lines += ["## Reading the numbers", "",
+              "* The validity mask is deliberately conservative: only cells the polar march can vouch "
+              "for (road between returns on the same level, raised ground near its curb, obstacle feet) "
+              "are valid; long ambiguous gaps between sparse rings, shadows and ground after unexplained "
+              "level jumps are unknown. IoU *valid* is therefore close to the precision of the drivable "
+              "layer; IoU *full* shows how much of the 100 m square a single sweep can cover at all "
+              "(cross streets behind parked cars and corners are not observable).",
+              "* Argoverse 2: the painted markings of this sweep are not brighter than the asphalt in the "
+              "lidar intensity (per-laser normalized), so almost no marking is found, and a marking "
+              "found is rarely on the map. Without markings the drivable corridor of a straight street "
+              "in a regular grid matches the next block (~170-180 m along the street) as well as the "
+              "true one: heading is right, position is one block off. The diagnostic row (the map "
+              "itself seen through the lidar's validity mask, markings included) localizes, so the "
+              "observed footprint is sufficient; what is missing is marking evidence.",
+              "* Simulated rain drops ~25-55 % of the returns (more at range): gaps between returns grow, "
+              "so more curb transitions fall into ambiguous gaps; precision drops more than recall.", ""]
     PIC.mkdir(parents=True, exist_ok=True)
     for name, img in pics.items():
         save_rgb(PIC / f"{name}.png", img)
