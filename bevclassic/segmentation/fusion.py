@@ -23,11 +23,15 @@ day      geometry classes 1.0; paint from markings 0.5, road 0.6 (colour leaks
          intensity 0.5                    onto sidewalks); no walkway/carpark
 night    as day                           markings 0.2, road 0.1 (only the
                                           headlight cone is lit; noise)
-rain     geometry 1.0; paint 0.15 (wet    markings 0.5, road 0.5 (haze, glare)
-         road: damped, dropped returns)
+rain     geometry 1.0; paint 0.4 (wet     markings 0.3, road 0.5 (haze, glare
+         road: damped, dropped returns)   blobs look like paint)
 ======== ================================ ====================================
 
-With ``min_support = 0.3`` the night camera (weights 0.1-0.2) never decides a
+The rain row was first lidar paint 0.15 / camera markings 0.5 (the textbook
+"trust lidar intensity less"); on a tuning town (seed 5, not the benchmark's) that
+made the fused divider IoU 0.09 against 0.20 for the lidar alone, because the
+simulated rain camera's glare is worse for paint than the damped lidar intensity;
+0.4 / 0.3 gave 0.18. With ``min_support = 0.3`` the night camera (weights 0.1-0.2) never decides a
 pixel alone. Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``):
 on simulated towns the fused road surface beats both sensors by day and in rain
 and equals the lidar at night; the thin paint classes stay weak for every source
@@ -180,9 +184,9 @@ class FusionSegmenter:
         night: SensorWeights = field(default_factory=lambda: SensorWeights(
             lidar=_lidar(0.5), camera=_camera(0.1, 0.2)))
         rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.15), camera=_camera(0.5, 0.5)))
+            lidar=_lidar(0.4), camera=_camera(0.5, 0.3)))
         night_rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.15), camera=_camera(0.1, 0.2)))
+            lidar=_lidar(0.4), camera=_camera(0.1, 0.2)))
         lidar: dict[str, Any] = field(default_factory=dict)
         camera: CameraSegmenter.Config = field(default_factory=CameraSegmenter.Config)
         occupancy_mask: bool = True
