@@ -27,7 +27,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -38,7 +37,7 @@ sys.path.insert(0, str(REPO))
 
 from bevclassic.geometry import EgoFrame, MapFrame, Pose2D, angle_diff  # noqa: E402
 from bevclassic.grid import SearchGrid  # noqa: E402
-from bevclassic.raster import CLASSES, BEVRaster, render_query  # noqa: E402
+from bevclassic.raster import BEVRaster, render_query  # noqa: E402
 from bevclassic.viz import colorize, save_rgb  # noqa: E402
 
 DATA = Path(os.environ.get("BEVCLASSIC_DATA", REPO.parent / "shared" / "data"))

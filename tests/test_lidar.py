@@ -12,7 +12,7 @@ from bevclassic.errors import InputError
 from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
 from bevclassic.lidar import GroundConfig, PointCloud, estimate_ground, lidar_bev, read_point_cloud
 from bevclassic.lidar.accumulate import accumulate
-from bevclassic.lidar.simulate import SimLidarConfig, simulate_sweep, write_sensor_files
+from bevclassic.lidar.simulate import simulate_sweep, write_sensor_files
 from bevclassic.raster import CLASSES, MapRaster, render_query
 
 from conftest import real_data
@@ -94,6 +94,16 @@ def test_npz_av2_keys_and_transform(tmp_path):
     c = read_point_cloud(p, T=T)
     assert np.allclose(c.xyz, xyz + T[:3, 3], atol=1e-4)
     assert np.array_equal(c.ring, ring) and np.allclose(c.origins, [[1.0, -2.0, 1.8]])
+
+
+def test_point_cloud_checks_its_arrays():
+    with pytest.raises(ValueError, match="intensity has 2 values for 3 points"):
+        PointCloud(np.zeros((3, 3)), intensity=np.zeros(2))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        PointCloud(np.zeros((3, 2)))
+    import bevclassic.lidar
+    import bevclassic.lidar.accumulate  # noqa: F401 - the submodule must not shadow the function
+    assert callable(bevclassic.lidar.accumulate)
 
 
 def test_ply_with_open3d(tmp_path):

@@ -88,7 +88,7 @@ def _stat_pictures(result) -> dict[str, np.ndarray]:
 
 
 def _load_input(args):
-    """(SensorInput, sample id or file stem, pose or None)."""
+    """(SensorInput, sample id or file stem, Sample or None)."""
     from ..errors import InputError
     from ..stages import SensorInput
 
@@ -125,7 +125,7 @@ def run(args) -> int:
     from ..viz import colorize, save_rgb
 
     out = Path(args.out)
-    inputs, name, sample = _load_input(args)
+    inputs, name, _ = _load_input(args)
     options = parse_overrides(args.set)
     if args.history is not None:
         options["max_history"] = args.history

@@ -94,7 +94,7 @@ def normalize_intensity(cloud: PointCloud, hgt: np.ndarray, is_ground: np.ndarra
     dev = np.abs(inten[g] - med[group[g]])
     mad, _ = cell_percentile(group[g], dev, ng, 50.0)
     # groups with few returns borrow the laser-wide statistics
-    ring_med, ring_cnt = cell_percentile(ring[g], inten[g], int(ring.max()) + 1, 50.0)
+    ring_med, _ = cell_percentile(ring[g], inten[g], int(ring.max()) + 1, 50.0)
     few = cnt < 20
     ring_of_group = np.arange(ng) // 64
     med = np.where(few, ring_med[np.minimum(ring_of_group, len(ring_med) - 1)], med)
