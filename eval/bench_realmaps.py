@@ -310,7 +310,8 @@ def localize(args, data: Path) -> int:
     for name, c in chars.items():
         lines.append(f"| {name} | {100 * c['drivable']:.1f} % | {c['classes']} | "
                      f"{100 * c['single_class_windows']:.0f} % |")
-    lines += ["", f"Total bench CPU: {time.process_time() - cpu0:.0f} s.", ""]
+    lines += ["", f"CPU of the invocation that wrote this file: {time.process_time() - cpu0:.0f} s (runs already "
+              "finished are resumed and re-scored, not re-localized).", ""]
     out = Path(args.out or REPO / "eval" / "results" / "realmaps_localization.md")
     extra = REPO / "eval" / "results" / "realmaps_localization_notes.md"
     if extra.is_file():
