@@ -205,6 +205,8 @@ def main(argv=None) -> int:
     retrieval_md = REPO / "eval" / "results" / "retrieval.md"
     lines += ["", "Classical retrievers on their own benchmark: "
               + ("`eval/results/retrieval.md`." if retrieval_md.is_file() else "`eval/results/retrieval.md` (not yet written).")]
+    lines += ["", "Other runs: `eval/results/learned_tiny_cnn.md` (the tiny CNN backbone, fine-tuned), "
+              "`eval/results/learned_pipeline.md` (preset `learned` end to end, `--pipeline-only`)."]
     lines += ["", "Paper (nuScenes val, DINOv2 backbone): top-1x1 46.7 %, top-3x3 86.4 %; these synthetic numbers "
               "are not comparable with them, only with the classical rows above."]
     out = Path(args.out)
