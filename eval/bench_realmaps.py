@@ -89,7 +89,8 @@ def main(argv=None) -> int:
     ap.add_argument("--history-samples", type=int, default=None, help="samples of the history datasets "
                     "(default: --samples)")
     ap.add_argument("--extra-runs", nargs="*", default=[], metavar="PRESET/LEVEL/MAP",
-                    help="single extra runs, e.g. accurate/noisy/nuscenes-hollandvillage")
+                    help="single extra runs, e.g. accurate/noisy/nuscenes-hollandvillage, optionally on "
+                    "the first N samples only: accurate/noisy/nuscenes-hollandvillage:40")
     args = ap.parse_args(argv)
     data = Path(args.data)
     if args.localize:
@@ -250,6 +251,8 @@ def localize(args, data: Path) -> int:
     for spec in args.extra_runs:
         try:
             preset, level, name = spec.split("/")
+            name, _, lim = name.partition(":")
+            limit = int(lim) if lim else None
             label, cfg = resolve(preset)
             from bevclassic.localizer import Localizer, LocalizerConfig
             Localizer(LocalizerConfig.from_mapping(cfg).to_mapping())
@@ -257,11 +260,12 @@ def localize(args, data: Path) -> int:
             notes.append(f"extra run `{spec}` not run: {e}")
             continue
         ds = _build(name, level, data, work, args.samples)
-        run = evaluate(ds, work / "runs" / f"{name}_{level}_{preset}", cfg, label=label, plots=False)
+        run = evaluate(ds, work / "runs" / (f"{name}_{level}_{preset}" + (f"_l{limit}" if limit else "")), cfg,
+                       label=label, plots=False, limit=limit)
         o = run.metrics["splits"]["overall"]
         t = run.metrics.get("timing") or {}
         pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
-        rows.append((name, level, preset, str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
+        rows.append((name, level, preset + (f" (first {limit})" if limit else ""), str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
                      *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
                      "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
         print(" | ".join(rows[-1]), flush=True)
