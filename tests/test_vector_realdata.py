@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import real_data
 
+from bevclassic.builders import build_av2
 from bevclassic.dataset import validate_dataset
 from bevclassic.geometry import Pose2D
 from bevclassic.raster import CLASSES
@@ -75,8 +76,7 @@ def test_lanelet2_every_class_comes_out_non_empty():
 
 
 def test_av2_builder_on_the_real_log(tmp_path):
-    s = __import__("bevclassic.builders", fromlist=["build_av2"]).build_av2(
-        real_data("av2-pit-7fab2350"), tmp_path / "ds", lidar="derived")
+    s = build_av2(real_data("av2-pit-7fab2350"), tmp_path / "ds", lidar="derived")
     ds, errors, _ = validate_dataset(tmp_path / "ds")
     assert errors == [] and s.samples == 2
     first = ds.samples[0]
