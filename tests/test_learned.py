@@ -56,16 +56,16 @@ def _town(seed: int, size: float = 200.0, res: float = 1.0) -> MapRaster:
     return MapRaster(layers, CLASSES, frame)
 
 
-def _dataset(root: Path, seed: int, n: int) -> Dataset:
-    m = _town(seed)
+def _dataset(root: Path, seed: int, n: int, res: float = 1.0) -> Dataset:
+    m = _town(seed, res=res)
     rng = np.random.default_rng(seed + 100)
     with DatasetWriter(root, grid_cells=4) as w:
         rel = w.add_map("town", m)
         for i in range(n):
             pose = Pose2D(*rng.uniform(10, 190, 2), rng.uniform(-math.pi, math.pi))
-            q = render_query(m, pose, EgoFrame.square(40.0, 1.0))
+            q = render_query(m, pose, EgoFrame.square(40.0, res))
             qrel, vrel = w.write_query(f"s{i}", q)
-            w.add_sample(Sample(f"s{i}", rel, None, pose, qrel, 1.0, query_valid=vrel))
+            w.add_sample(Sample(f"s{i}", rel, None, pose, qrel, res, query_valid=vrel))
     return Dataset(root)
 
 
@@ -315,3 +315,27 @@ def test_train_retriever_cli_prints_the_loss_per_epoch_and_saves_a_usable_model(
     assert loaded.cfg.cells == 4 and len(loaded.meta["history"]) == 2
     assert main(["train-retriever", str(tmp_path / "train"), "--out", str(model), "--set", "model.dimm=3"]) == 1
     assert "unknown key 'dimm'" in capsys.readouterr().err
+
+
+def test_eval_preset_learned_runs_a_trained_model_end_to_end(tmp_path, capsys):
+    import json
+
+    from bevclassic.cli import main
+    from bevclassic.learned.train import TrainConfig, train
+
+    ds = _dataset(tmp_path / "data", seed=4, n=3, res=0.5)
+    result = train(ds, config=TrainConfig(model=SMALL, epochs=1, batch_size=4, windows_per_sample=1))
+    model = tmp_path / "m.pt"
+    save_model(model, result.model)
+    run = tmp_path / "run"
+    code = main(["eval", str(tmp_path / "data"), "--out", str(run), "--preset", "learned", "--quiet",
+                 "--no-plots", "--set", f"retriever.options.model={model}", "--set", "retriever.options.threads=1"])
+    assert code == 0, capsys.readouterr().err
+    preds = [json.loads(line) for line in (run / "predictions.jsonl").read_text().splitlines()]
+    assert len(preds) == 3
+    # every prediction's cell is the learned retriever's top cell for that sample
+    r = registry.create("retriever", "learned", {"model": str(model)})
+    for p in preds:
+        s = ds[p["id"]]
+        window, grid = ds.load_window(s)
+        assert tuple(p["cell"]) == r.retrieve(ds.load_query(s), r.prepare(window, grid)).best.cell
