@@ -76,6 +76,12 @@ class Positions:
         return (int(self.cell_rows[i]), int(self.cell_cols[j]))
 
 
+def cell_of_point(grid: SearchGrid, xy) -> tuple[int, int]:
+    """Cell of a world point, clamped into the window (sub-pixel peaks may sit on its edge)."""
+    x0, y0, x1, y1 = grid.window
+    return grid.cell_of((min(max(float(xy[0]), x0), x1), min(max(float(xy[1]), y0), y1)))
+
+
 def cell_pool(surface: np.ndarray, pos: Positions) -> np.ndarray:
     """Max of a (h, w) surface within each grid cell -> (n, n); -inf for cells without positions."""
     n = pos.grid.cells

@@ -24,7 +24,8 @@ from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
 from ..raster import CLASSES, BEVRaster, MapRaster
 
 __all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapCanvas",
-           "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "templates", "disc_mask",
+           "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "support_groups",
+           "apply_support", "MARKING_CLASSES", "templates", "disc_mask",
            "template_size"]
 
 
@@ -224,6 +225,43 @@ def query_pyramid(query: BEVRaster, specs: Sequence[ChannelSpec], *, resolutions
                           edge_sigma_m=edge_sigma_m, valid=query.valid) * valid
     return tuple(QueryPyramid(block_mean(feats, f), block_mean(valid, f), EgoFrame((h // f, w // f), r))
                  for r, f in zip(resolutions, factors))
+
+
+MARKING_CLASSES = ("ped_crossing", "stop_line", "divider")
+
+
+def support_groups(specs: Sequence[ChannelSpec], query: BEVRaster, *, radius_m: float,
+                   margin_m: float, min_radius_m: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """Support radius per weight group and the group of each channel.
+
+    Perception reports painted markings only near the vehicle (beyond that, "no
+    marking" is an absence of evidence, not evidence of absence). Channels made only
+    of marking classes are therefore correlated inside the disc that holds the
+    query's observed markings (their farthest pixel plus ``margin_m``); every other
+    channel over the whole ``radius_m`` disc.
+
+    Returns
+    -------
+    radii : (G,) float, metres (group 0 is the full disc)
+    groups : (K,) int
+    """
+    is_mark = np.array([all(c in MARKING_CLASSES for c in s.classes) for s in specs])
+    groups = is_mark.astype(int)
+    if not is_mark.any():
+        return np.array([radius_m]), groups
+    marks = _union(query.layers, query.classes, MARKING_CLASSES) * query.valid
+    ego = query.frame.pixel_centers_ego()
+    rho = np.hypot(ego[..., 0], ego[..., 1])[marks >= 0.5]
+    r_mark = float(rho.max()) + margin_m if rho.size else radius_m
+    return np.array([radius_m, float(np.clip(r_mark, min_radius_m, radius_m))]), groups
+
+
+def apply_support(vals: np.ndarray, wts: np.ndarray, radii: np.ndarray, groups: np.ndarray, *,
+                  resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Restrict templates to each group's disc: -> vals (R, K, S, S), wts (R, G, S, S)."""
+    size = vals.shape[-1]
+    discs = np.stack([disc_mask(size, resolution, float(r)) for r in radii])  # (G, S, S)
+    return vals * discs[groups][None], wts[:, None] * discs[None]
 
 
 def channel_variance(q: QueryPyramid) -> np.ndarray:

@@ -36,7 +36,8 @@ def _corr(tspec: np.ndarray, mspec: np.ndarray, shape, out) -> np.ndarray:
 
 def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
                fft_shape: tuple[int, int], out_shape: tuple[int, int],
-               map_valid_spec: np.ndarray | None = None, min_var: float = 1e-4) -> np.ndarray:
+               map_valid_spec: np.ndarray | None = None, groups: np.ndarray | None = None,
+               min_var: float = 1e-4) -> np.ndarray:
     """Per-channel normalized cross-correlation summed over the template's weight only.
 
     ``NCC = (sum w q m - sum w q * sum w m / N) / sqrt(var_q * var_m)`` with every sum
@@ -52,8 +53,10 @@ def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, 
     map_spec, map_sq_spec : complex, (K, Fh, Fw//2+1) or (R, K, Fh, Fw//2+1)
         Spectra of the map channels (zero where the map is unknown) and of their squares.
     vals : (R, K, S, S) float32, template values premultiplied by ``wts``
-    wts : (R, S, S) or (R, K, S, S) float32, template weights in [0, 1] (shared by all
-        channels, or one per channel)
+    wts : (R, S, S) or (R, G, S, S) float32, template weights in [0, 1], shared by all
+        channels or one per group of channels
+    groups : (K,) int, optional
+        Weight group of each channel when ``wts`` is (R, G, S, S) (default: one each).
     fft_shape, out_shape : FFT size and the number of valid offsets kept.
     map_valid_spec : complex, (Fh, Fw//2+1) or (R, 1, Fh, Fw//2+1), optional
         Spectrum of the map's validity (1 known, 0 unknown).
@@ -64,11 +67,15 @@ def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, 
     -------
     (R, K, oh, ow) float32 NCC in [-1, 1].
     """
-    w4 = wts if wts.ndim == 4 else wts[:, None]
+    wg = wts if wts.ndim == 4 else wts[:, None]
+    if wg.shape[1] == 1:
+        w4, tw = wg, template_spectrum(wg, fft_shape)
+    else:
+        groups = np.arange(wg.shape[1]) if groups is None else np.asarray(groups)
+        w4, tw = wg[:, groups], template_spectrum(wg, fft_shape)[:, groups]
     with np.errstate(divide="ignore", invalid="ignore"):
         qq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).astype(np.float32)
     tv = template_spectrum(vals, fft_shape)
-    tw = template_spectrum(w4, fft_shape)
     a = _corr(tv, map_spec, fft_shape, out_shape)
     b = _corr(tw, map_spec, fft_shape, out_shape)
     b2 = _corr(tw, map_sq_spec, fft_shape, out_shape)
@@ -120,26 +127,29 @@ def local_normalize(channels: np.ndarray, disc: np.ndarray, *, floor: float) -> 
 
 
 def matched_filter(map_hat_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, weights: np.ndarray,
-                   active: np.ndarray, *, fft_shape, out_shape) -> np.ndarray:
+                   active: np.ndarray, *, fft_shape, out_shape,
+                   groups: np.ndarray | None = None) -> np.ndarray:
     """Coarse score: zero-mean, unit-variance query channels against whitened map channels.
 
     The query is normalized per channel and heading over its own weighted support; the
     channels are combined in the Fourier domain, so each heading costs one inverse FFT.
+    ``wts`` and ``groups`` as in :func:`masked_ncc`.
 
     Returns
     -------
     (R, oh, ow) float32, roughly NCC-scaled.
     """
-    w = wts.astype(np.float64)
-    n = np.maximum(w.sum((1, 2)), 1e-9)[:, None]
+    wg = wts if wts.ndim == 4 else wts[:, None]
+    w4 = wg if groups is None or wg.shape[1] == 1 else wg[:, np.asarray(groups)]
+    n = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)  # (R, K or 1)
     mu = vals.sum((2, 3), dtype=np.float64) / n
     with np.errstate(divide="ignore", invalid="ignore"):
-        qsq = np.where(w[:, None] > 1e-6, vals.astype(np.float64) ** 2 / w[:, None], 0.0).sum((2, 3))
+        qsq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).sum((2, 3), dtype=np.float64)
     sd = np.sqrt(np.maximum(qsq / n - mu ** 2, 1e-12))
     cw = np.where(active, weights, 0.0)
     cw = cw / max(cw.sum(), 1e-12)
     scale = (cw[None, :] / (sd * n)).astype(np.float32)  # (R, K)
-    q = (vals - mu[..., None, None].astype(np.float32) * wts[:, None]) * scale[..., None, None]
+    q = (vals - mu[..., None, None].astype(np.float32) * w4) * scale[..., None, None]
     spec = template_spectrum(q, fft_shape)
     total = np.einsum("rkij,kij->rij", spec, map_hat_spec)
     return sfft.irfft2(total, s=fft_shape, workers=1)[:, :out_shape[0], :out_shape[1]].astype(np.float32)

@@ -120,12 +120,15 @@ class CorrelationRetriever:
         #: channel -> weight; "a+b" is a union of classes, "edge:a" the softened boundary of a
         channels: dict[str, float] = field(default_factory=default_channels)
         #: Gaussian softening of boundary channels, metres
-        edge_sigma_m: float = 1.0
+        edge_sigma_m: float = 1.5
         #: disc of the query that is correlated, metres (the query's half extent)
         radius_m: float = 50.0
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: below this fraction of observed query pixels the retrieval declines
+        #: marking-only channels are correlated within the query's farthest observed
+        #: marking plus this margin (perception sees paint only near the car); < 0: whole disc
+        marking_margin_m: float = 4.0
         min_valid_fraction: float = 0.02
         max_candidates: int = 10
         headings_per_candidate: int = 3
@@ -165,11 +168,17 @@ class CorrelationRetriever:
         pos = index.positions
         yaws = C.yaw_grid(cfg.rotations)
         vol = np.empty((len(yaws),) + pos.shape, np.float32)
+        if cfg.marking_margin_m < 0:
+            radii, groups = np.array([cfg.radius_m]), np.zeros(len(self.specs), int)
+        else:
+            radii, groups = F.support_groups(self.specs, query, radius_m=cfg.radius_m,
+                                             margin_m=cfg.marking_margin_m)
         for k in range(0, len(yaws), cfg.rotation_chunk):
             ys = yaws[k:k + cfg.rotation_chunk]
             vals, wts = F.templates(q, ys, resolution=cfg.resolution, size=size, radius_m=cfg.radius_m)
+            vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.resolution)
             ncc = masked_ncc(index.spec, index.spec_sq, vals, wts, fft_shape=index.fft_shape,
-                             out_shape=pos.shape, map_valid_spec=index.spec_valid)
+                             out_shape=pos.shape, map_valid_spec=index.spec_valid, groups=groups)
             vol[k:k + len(ys)] = combine(ncc, weights, active)
         return vol, yaws
 
@@ -206,6 +215,8 @@ class CorrelationRetriever:
             prof = vol[:, i, j]
             dk = C.parabola(prof[k - 1], prof[k], prof[(k + 1) % len(yaws)])
             x, y = pos.world(i + di, j + dj)
+            if C.cell_of_point(index.grid, (x, y)) != (r, c):  # keep the pose inside its cell
+                x, y = pos.world(i, j)
             yaw = yaws[k] + dk * step
             heads = C.heading_modes(prof, yaws, cfg.headings_per_candidate, min_separation=sep)
             heads = [(yaw, float(prof[k]))] + [h for h in heads[1:]]

@@ -121,14 +121,21 @@ class PyramidRetriever:
         headings_per_peak: int = 2
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
-        max_pairs: int = 16
+        max_pairs: int = 20
         channels: dict[str, float] = field(default_factory=default_channels)
-        edge_sigma_m: float = 1.0
+        #: boundary softening at the fine level (sharp: it ranks the final hypotheses)
+        edge_sigma_m: float = 1.5
+        #: boundary softening at the coarse level (wide: a 4 m / 10 deg lattice must not
+        #: step over the true peak)
+        coarse_edge_sigma_m: float = 3.0
         radius_m: float = 50.0
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: floor of the local map spread in the coarse whitening (avoids amplifying noise)
         whiten_floor: float = 0.05
+        #: marking-only channels are correlated within the query's farthest observed
+        #: marking plus this margin (perception sees paint only near the car); < 0: whole disc
+        marking_margin_m: float = 4.0
         min_valid_fraction: float = 0.02
         max_candidates: int = 10
 
@@ -153,7 +160,7 @@ class PyramidRetriever:
         cfg = self.config
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         coarse = F.map_canvas(window, grid.window, self.specs, resolution=cfg.coarse_resolution,
-                              pad=sc // 2, edge_sigma_m=cfg.edge_sigma_m)
+                              pad=sc // 2, edge_sigma_m=cfg.coarse_edge_sigma_m)
         disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
         # unknown map (outside the raster) is whitened to 0: it neither matches nor mismatches
         white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
@@ -171,9 +178,10 @@ class PyramidRetriever:
         n = index.grid.cells
         if C.valid_fraction(query) < cfg.min_valid_fraction:
             return Retrieval.failed("query has (almost) no valid pixels", n)
-        qc, qf = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m,
-                                 resolutions=[cfg.coarse_resolution / cfg.supersample,
-                                              cfg.fine_resolution / cfg.supersample])
+        (qc,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.coarse_edge_sigma_m,
+                                resolutions=[cfg.coarse_resolution / cfg.supersample])
+        (qf,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m,
+                                resolutions=[cfg.fine_resolution / cfg.supersample])
         active = F.channel_variance(qf) > 1e-3
         if not active.any():
             return Retrieval.failed("query has no structure inside its valid area", n)
@@ -183,8 +191,10 @@ class PyramidRetriever:
         pc = index.positions("coarse")
         yaws = C.yaw_grid(cfg.coarse_rotations)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+        radii, groups = self._support(query)
         vals, wts = F.templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
-        vol = matched_filter(index.coarse_spec, vals, wts, weights, active,
+        vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.coarse_resolution)
+        vol = matched_filter(index.coarse_spec, vals, wts, weights, active, groups=groups,
                              fft_shape=index.coarse.shape[1:], out_shape=pc.shape)
         surface = vol.max(0)
         coarse_cells = C.cell_pool(surface, pc)
@@ -199,13 +209,19 @@ class PyramidRetriever:
         pairs = pairs[:cfg.max_pairs]
 
         # 3. fine exact masked NCC around each pair
-        fine = self._refine(qf, index, pairs, weights, active)
+        fine = self._refine(qf, index, pairs, weights, active, (radii, groups))
         cells, entries = self._cells(fine, coarse_cells, pairs, index.positions("fine"), sep)
         debug = {"coarse_surface": surface, "coarse_cell_scores": coarse_cells,
                  "coarse_resolution": pc.resolution, "pairs": len(pairs)}
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
 
-    def _refine(self, qf: F.QueryPyramid, index: PyramidIndex, pairs, weights, active):
+    def _support(self, query: BEVRaster):
+        cfg = self.config
+        if cfg.marking_margin_m < 0:
+            return np.array([cfg.radius_m]), np.zeros(len(self.specs), int)
+        return F.support_groups(self.specs, query, radius_m=cfg.radius_m, margin_m=cfg.marking_margin_m)
+
+    def _refine(self, qf: F.QueryPyramid, index: PyramidIndex, pairs, weights, active, support):
         """Exact masked NCC around each (peak, heading) pair -> list of refined hypotheses."""
         cfg = self.config
         pf = index.positions("fine")
@@ -237,6 +253,7 @@ class PyramidRetriever:
         spec_sq = rspectrum(patches * patches, fft_shape)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         vals, wts = F.templates(qf, yaws_all, resolution=cfg.fine_resolution, size=sf, radius_m=cfg.radius_m)
+        vals, wts = F.apply_support(vals, wts, *support, resolution=cfg.fine_resolution)
         score = np.empty((len(which), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
         for sel in (~edge, edge):  # patches reaching past the map get the map-masked NCC
@@ -246,7 +263,7 @@ class PyramidRetriever:
             if sel is edge:
                 kw["map_valid_spec"] = rspectrum(known, fft_shape)[which[sel]][:, None]
             ncc = masked_ncc(spec[which[sel]], spec_sq[which[sel]], vals[sel], wts[sel],
-                             fft_shape=fft_shape, out_shape=(span, span), **kw)
+                             fft_shape=fft_shape, out_shape=(span, span), groups=support[1], **kw)
             score[sel] = combine(ncc, weights, active)
         score = score.reshape(len(pairs), len(offs), span, span)
         out = []
@@ -267,7 +284,7 @@ class PyramidRetriever:
             gi, gj = int(ii[a]), int(jj[b])
             x, y = pf.world(gi + da, gj + db)
             yaw = pairs[p][3] + offs[k] + dk * step
-            out.append((best, pf.cell(gi, gj), float(x), float(y), float(yaw)))
+            out.append((best, C.cell_of_point(index.grid, (x, y)), float(x), float(y), float(yaw)))
         return out
 
     def _cells(self, fine, coarse_cells, pairs, pf: C.Positions, sep: float):
