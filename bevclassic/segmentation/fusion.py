@@ -28,14 +28,16 @@ rain     geometry 1.0; paint 0.4 (wet     markings 0.3, road 0.5 (haze, glare
 ======== ================================ ====================================
 
 The rain row was first lidar paint 0.15 / camera markings 0.5 (the textbook
-"trust lidar intensity less"); on a tuning town (seed 5, not the benchmark's) that
-made the fused divider IoU 0.09 against 0.20 for the lidar alone, because the
-simulated rain camera's glare is worse for paint than the damped lidar intensity;
-0.4 / 0.3 gave 0.18. With ``min_support = 0.3`` the night camera (weights 0.1-0.2) never decides a
-pixel alone. Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``):
-on simulated towns the fused road surface beats both sensors by day and in rain
-and equals the lidar at night; the thin paint classes stay weak for every source
-(IoU < 0.1 at 0.5 m/px) and the weighted mean does not improve them.
+"trust lidar intensity less"); on a tuning town (seed 5, not the benchmark's)
+that made the fused divider IoU 0.09 against 0.20 for the lidar alone, because
+the simulated rain camera's glare is worse for paint than the damped lidar
+intensity; 0.4 / 0.3 gave 0.18. With ``min_support = 0.3`` the night camera
+(weights 0.1-0.2) never decides a pixel alone.
+
+Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``, town seed 3):
+the fused road surface beats both sensors by day and in rain and equals the
+lidar at night; the thin paint classes stay weak for every source (IoU < 0.2 at
+0.5 m/px) and the fused paint is mostly a little below the lidar's.
 
 Change any entry by name, e.g. ``--set segmenter.night.camera.divider=0.5``.
 """
