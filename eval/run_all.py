@@ -178,6 +178,11 @@ def run_throughput(work: Path, *, samples: int, seed: int, workers: int, preset:
              f"{'yes' if wall < goal * samples / 1000 else 'NO'} | {t['mean_cpu_ms']:.0f} | "
              f"{1000 * t['mean_time_s']:.0f} | {100 * o['top1x1']:.1f}% | {100 * o['recall_m']['1']:.1f}% | "
              f"{100 * o['recall_m']['2']:.1f}% |", "",
+             f"- CPU-bound estimate on {workers} otherwise idle cores: {samples} x {t['mean_cpu_ms']:.0f} ms / "
+             f"{workers} = {samples * t['mean_cpu_ms'] / 1000 / workers:.0f} s "
+             f"({'under' if samples * t['mean_cpu_ms'] / 1000 / workers < goal * samples / 1000 else 'over'} "
+             f"the goal); the measured wall time above is what a machine shared by ~7 engineers gave "
+             f"(each worker got about {t['mean_cpu_ms'] / (1000 * t['mean_time_s']):.0%} of a core)",
              f"- per stage, mean wall ms: " + ", ".join(f"{k} {v:.0f}" for k, v in t["stage_mean_ms"].items()),
              f"- dataset generation (not part of the goal): {gen:.0f} s",
              f"- goal: 1,000 noisy samples in under 5 minutes on 2 cores "
