@@ -20,6 +20,11 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "wr
 
 DEFAULT_PRESET = "fast"
 
+# Every preset aligns only the top-1 cell: on the hard synthetic level, aligning the 3 best
+# distinct cells and keeping the most confident answer lost a third of the Recall@1 m hits
+# (50 samples: 36% -> 24%): the aligner's confidence is not comparable across blocks. top_k
+# stays a config value for aligners whose confidence is.
+
 PRESETS: dict[str, dict] = {
     "fast": {
         "segmenter": {"name": "query", "options": {}},
@@ -31,7 +36,7 @@ PRESETS: dict[str, dict] = {
         "segmenter": {"name": "query", "options": {}},
         "retriever": {"name": "correlation", "options": {}},
         "aligner": {"name": "ecc", "options": {}},
-        "frames": 1, "top_k": 3,
+        "frames": 1, "top_k": 1,
     },
     "paper-orb": {
         "segmenter": {"name": "query", "options": {}},
@@ -55,19 +60,19 @@ PRESETS: dict[str, dict] = {
         "segmenter": {"name": "lidar", "options": {}},
         "retriever": {"name": "pyramid", "options": {}},
         "aligner": {"name": "correlation", "options": {}},
-        "frames": 1, "top_k": 3,
+        "frames": 1, "top_k": 1,
     },
     "fusion": {
         "segmenter": {"name": "fusion", "options": {}},
         "retriever": {"name": "pyramid", "options": {}},
         "aligner": {"name": "correlation", "options": {}},
-        "frames": 1, "top_k": 3,
+        "frames": 1, "top_k": 1,
     },
 }
 
 DESCRIPTIONS: dict[str, str] = {
     "fast": "the default: coarse-to-fine pyramid retrieval + correlation alignment of the top cell",
-    "accurate": "exhaustive FFT retrieval + correlation/ECC refinement of the 3 best distinct cells",
+    "accurate": "exhaustive FFT retrieval (accuracy ceiling) + correlation then ECC refinement",
     "paper-orb": "the paper's classical baseline: ORB features + RANSAC in the 3x3 block",
     "paper-sift": "the paper's classical baseline: SIFT features + RANSAC in the 3x3 block",
     "learned": "learned cross-attention retriever (needs torch) + correlation alignment",
