@@ -92,8 +92,20 @@ def localize_query(query: BEVRaster, vmap_window, grid, localizer):
     return localizer.localize(SensorInput({}, {}), vmap_window, grid)
 
 
+def _replace_layers(bev: BEVRaster, gt: BEVRaster, classes) -> BEVRaster:
+    """``bev`` with the layers of ``classes`` taken from ``gt`` inside ``bev.valid``."""
+    layers = bev.layers.copy()
+    for i, c in enumerate(bev.classes):
+        if c in classes:
+            layers[i] = gt.layer(c) * bev.valid
+    return BEVRaster(layers, bev.classes, bev.frame, bev.valid)
+
+
 # --------------------------------------------------------------------------------------
-def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 0):
+def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 0, *, sim_config=None,
+                    tag: str = "", conditions=(False, True), diagnostics: bool = False):
+    """IoU and localization rows per condition; ``diagnostics`` adds dry localization rows with
+    ground-truth layers inside the lidar's validity mask (all classes / markings only)."""
     from bevclassic.lidar import lidar_bev, simulate_sweep
     from bevclassic.localizer import Localizer
     from bevclassic.protocol import perturbed_window
@@ -104,19 +116,21 @@ def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 
     loc_rows = {}
     pics = {}
     loc = Localizer({})
-    for rain in (False, True):
+    for rain in conditions:
         inter = {c: [0, 0] for c in EVAL_CLASSES}
         union = {c: [0, 0] for c in EVAL_CLASSES}
         per_sample = []
         times = []
         errs = []
-        rng = np.random.default_rng(rng_seed)
+        diag_errs = {"truth layers in the lidar validity mask": [], "lidar drivable/walkway + true markings": []}
+        rng = np.random.default_rng(rng_seed)  # poses and windows: the same for every sensor
+        noise = np.random.default_rng(rng_seed + 1000)
         k = 0
         for seed in seeds:
             town = make_town(seed, size_m=1000.0)
             for _ in range(n_samples // len(seeds)):
                 pose = sample_drive_pose(town, rng)
-                cloud = simulate_sweep(town, pose, rain=rain, rng=rng)
+                cloud = simulate_sweep(town, pose, rain=rain, rng=noise, config=sim_config)
                 t0 = time.process_time()
                 bev = lidar_bev(cloud, frame=FRAME).raster
                 times.append(time.process_time() - t0)
@@ -133,18 +147,25 @@ def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 
                 a, b = iou(bev.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5, v)
                 per_sample.append(a / max(b, 1))
                 if k < 2:
-                    pics[f"sim_{'rain' if rain else 'dry'}_{k}"] = side_by_side(
+                    pics[f"sim{tag}_{'rain' if rain else 'dry'}_{k}"] = side_by_side(
                         colorize(bev.layers, bev.classes, bev.valid), colorize(gt.layers, gt.classes, gt.valid),
                         overlay(bev.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5, bev.valid))
                 if k < n_loc:
                     window = perturbed_window(pose.xy, rng, map_bounds=town.map.frame.bounds)
                     crop = town.map.crop(window)
                     grid = SearchGrid(crop.frame.bounds, 10)
-                    res = localize_query(bev.with_classes(crop.classes), crop, grid, loc)
-                    if res.ok and res.pose is not None:
-                        errs.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw)))))
-                    else:
-                        errs.append((math.inf, math.inf))
+                    queries = [(errs, bev)]
+                    if diagnostics and not rain:
+                        marks = [c for c in bev.classes if c in ("divider", "ped_crossing", "stop_line")]
+                        queries += [(diag_errs["truth layers in the lidar validity mask"],
+                                     _replace_layers(bev, gt, bev.classes)),
+                                    (diag_errs["lidar drivable/walkway + true markings"], _replace_layers(bev, gt, marks))]
+                    for out, q in queries:
+                        res = localize_query(q.with_classes(crop.classes), crop, grid, loc)
+                        if res.ok and res.pose is not None:
+                            out.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw)))))
+                        else:
+                            out.append((math.inf, math.inf))
                 k += 1
         cond = "rain" if rain else "dry"
         rows[cond] = {c: (inter[c][0] / max(union[c][0], 1), inter[c][1] / max(union[c][1], 1)) for c in EVAL_CLASSES}
@@ -152,12 +173,13 @@ def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 
         rows[cond]["_ms"] = 1000 * float(np.mean(times))
         rows[cond]["_p10"] = float(np.percentile(per_sample, 10))
         rows[cond]["_median"] = float(np.median(per_sample))
-        e = np.array(errs) if errs else np.zeros((0, 2))
-        loc_rows[cond] = {
-            "n": len(e),
-            **{f"R@{d}m": float(np.mean(e[:, 0] <= d)) if len(e) else float("nan") for d in (1, 2, 5)},
-            "R@2m&2deg": float(np.mean((e[:, 0] <= 2) & (e[:, 1] <= 2))) if len(e) else float("nan"),
-        }
+        for label, ee in [(cond, errs)] + [(f"{cond}, diagnostic: {d}", v) for d, v in diag_errs.items() if v]:
+            e = np.array(ee) if ee else np.zeros((0, 2))
+            loc_rows[label] = {
+                "n": len(e),
+                **{f"R@{d}m": float(np.mean(e[:, 0] <= d)) if len(e) else float("nan") for d in (1, 2, 5)},
+                "R@2m&2deg": float(np.mean((e[:, 0] <= 2) & (e[:, 1] <= 2))) if len(e) else float("nan"),
+            }
     return rows, loc_rows, pics
 
 
@@ -266,6 +288,82 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
 
 
 # --------------------------------------------------------------------------------------
+def bench_av2_paint():
+    """Is lane paint brighter than asphalt in the AV2 intensities?
+
+    For ground returns (lowest 8 cm of each 1 m cell, 3-40 m range) of each sweep, the mean
+    raw intensity and the fraction of returns >= 3x their laser's ground median (the
+    detector's ``paint_ratio``) by distance to the mapped boundaries of each mark type (3D
+    polylines moved into the ego frame with the sweep's full 6-DoF pose). Returns rows and
+    a picture: max per-laser normalized ground intensity at 0.2 m/px, bare and with the
+    mapped painted boundaries (red), unpainted boundaries (teal) and crossings (green).
+    """
+    import cv2
+    import shapely
+
+    mp = json.loads(next((AV2 / "map").glob("log_map_archive_*.json")).read_text())
+    poses = json.loads((AV2 / "derived" / "sweep_poses.json").read_text())["sweeps"]
+    bins = (0.0, 0.15, 0.3, 1.0, 3.0)
+    rows, pics = [], {}
+    for ts, rec in poses.items():
+        z = np.load(AV2 / "derived" / f"{ts}.npz")
+        T = np.array(rec["city_SE3_egovehicle"], float)
+        Tinv = np.linalg.inv(T)
+        xyz = z["xyz"].astype(np.float64)
+        inten = z["intensity"].astype(np.float64)
+        laser = z["laser_number"].astype(int)
+        r = np.hypot(xyz[:, 0], xyz[:, 1])
+        key = np.floor(xyz[:, 0]).astype(int) * 4096 + np.floor(xyz[:, 1]).astype(int)
+        _, inv = np.unique(key, return_inverse=True)
+        low = np.full(inv.max() + 1, np.inf)
+        np.minimum.at(low, inv, xyz[:, 2])
+        g = (xyz[:, 2] - low[inv] < 0.08) & (r > 3) & (r < 40)
+        med = np.array([np.median(inten[g & (laser == k)]) if (g & (laser == k)).sum() > 10 else np.nan
+                        for k in range(laser.max() + 1)])
+        nrm = inten / np.maximum(np.nan_to_num(med[laser], nan=np.inf), 1.0)
+        world = shapely.points((xyz[g] @ T[:3, :3].T + T[:3, 3])[:, :2])
+        lines: dict[str, list] = {}
+        for ls in mp["lane_segments"].values():
+            for side in ("left", "right"):
+                pts = [(p["x"], p["y"]) for p in ls[f"{side}_lane_boundary"]]
+                lines.setdefault(ls[f"{side}_lane_mark_type"], []).append(shapely.LineString(pts))
+        for mt in sorted(lines):
+            d = shapely.distance(world, shapely.union_all(lines[mt]))
+            cells = []
+            for a, b in zip(bins[:-1], bins[1:]):
+                m = (d >= a) & (d < b)
+                cells.append((int(m.sum()), float(inten[g][m].mean()) if m.any() else float("nan"),
+                              float((nrm[g][m] >= 3.0).mean()) if m.any() else float("nan")))
+            rows.append({"sweep": ts[-9:], "mark": mt, "cells": cells})
+        # picture: ego frame, forward up, 0.2 m/px, 40 m square around the vehicle
+        res, half = 0.2, 20.0
+        n = int(2 * half / res)
+        row = ((half - xyz[:, 0]) / res).astype(int)
+        col = ((half - xyz[:, 1]) / res).astype(int)
+        ok = g & (row >= 0) & (row < n) & (col >= 0) & (col < n)
+        img = np.zeros((n, n))
+        np.maximum.at(img, (row[ok], col[ok]), nrm[ok])
+        bare = cv2.cvtColor(np.clip(img * 60, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2RGB)
+        over = bare.copy()
+
+        def draw(pts3, colour):
+            e = np.asarray(pts3, float) @ Tinv[:3, :3].T + Tinv[:3, 3]
+            rc = np.stack([(half - e[:, 1]) / res, (half - e[:, 0]) / res], 1).round().astype(np.int32)
+            cv2.polylines(over, [rc.reshape(-1, 1, 2)], False, colour, 1)
+
+        for ls in mp["lane_segments"].values():
+            for side in ("left", "right"):
+                painted = ls[f"{side}_lane_mark_type"] != "NONE"
+                draw([(p["x"], p["y"], p["z"]) for p in ls[f"{side}_lane_boundary"]],
+                     (255, 40, 40) if painted else (0, 90, 90))
+        for pc in mp["pedestrian_crossings"].values():
+            for edge in ("edge1", "edge2"):
+                draw([(p["x"], p["y"], p["z"]) for p in pc[edge]], (40, 255, 40))
+        big = lambda im: cv2.resize(im, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)  # noqa: E731
+        pics[f"av2_intensity_{ts[-9:]}"] = side_by_side(big(bare), big(over))
+    return rows, pics
+
+
 def bench_nuscenes():
     from bevclassic.registry import create
     from bevclassic.stages import SensorInput
@@ -318,9 +416,18 @@ def main(argv=None) -> int:
              "(one core) per sweep, BEV only.", ""]
     pics = {}
     if not args.skip_sim:
-        rows, loc_rows, p = bench_simulated(n_sim, n_loc)
+        from bevclassic.lidar.simulate import SimLidarConfig
+
+        rows, loc_rows, p = bench_simulated(n_sim, n_loc, diagnostics=True)
         pics.update(p)
-        lines += ["## Simulated lidar (32 beams, -30..+10 deg, 0.3 deg azimuth) in synthetic towns", "",
+        r64, l64, p = bench_simulated(n_sim, n_loc, sim_config=SimLidarConfig.hdl64(), tag="64")
+        pics.update(p)
+        rows.update({f"{k}, 64 beams": v for k, v in r64.items()})
+        loc_rows.update({f"{k}, 64 beams": v for k, v in l64.items()})
+        lines += ["## Simulated lidar in synthetic towns", "",
+                  "Sensors: default 32 beams (HDL-32E like nuScenes': -30..+10 deg, 0.3 deg azimuth, ~35k "
+                  "returns); *64 beams*: `SimLidarConfig.hdl64()` (HDL-64E / Argoverse 2 like: -24.9..+2 deg, "
+                  "0.2 deg azimuth, ~110k returns). Same towns and poses for both.", "",
                   "IoU of the lidar BEV against the ground-truth render at the true pose, pooled over "
                   "samples. *valid*: inside the lidar's validity mask (observed cells, what the matcher "
                   "compares); *full*: the whole 100 m x 100 m square (unobserved cells count as misses).", "",
@@ -365,6 +472,18 @@ def main(argv=None) -> int:
             for r in loc_rows:
                 lines.append(f"| {r['config']} | {r['n']} | {r['median_m']:.1f} | {r['median_deg']:.1f} | "
                              f"{r['ok_2m_2deg']}/{r['n']} | {r['R@5m']:.2f} |")
+        lines.append("")
+        prow, p = bench_av2_paint()
+        pics.update(p)
+        lines += ["Is the paint brighter than the asphalt? Ground returns (lowest 8 cm of each 1 m cell, "
+                  "3-40 m) by distance to the mapped lane boundaries of each mark type (3D polylines "
+                  "moved into the ego frame with the full 6-DoF pose): returns / mean raw intensity / "
+                  "fraction >= 3x their laser's ground median (the detector's `paint_ratio`). Paint that "
+                  "a lidar sees shows as a much higher mean and fraction in the first column.", "",
+                  "| sweep | mark type | 0-0.15 m | 0.15-0.3 m | 0.3-1 m | 1-3 m |", "|---|---|---|---|---|---|"]
+        for r in prow:
+            lines.append(f"| {r['sweep']} | {r['mark']} | " + " | ".join(
+                f"{n} / {m:.1f} / {f:.3f}" for n, m, f in r["cells"]) + " |")
         lines.append("")
     else:
         lines += [f"Argoverse 2 data not found at {AV2}: skipped.", ""]

@@ -641,7 +641,7 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
 
     paint_score = normalize_intensity(cloud, hgt, is_ground, cfg=cfg.markings)
     stats = _cell_stats(frame, cloud, hgt, ground, is_ground, paint_score)
-    marks = detect_markings(stats, road, frame=frame, config=cfg.markings)
+    marks = detect_markings(stats, road, frame=frame, config=cfg.markings, boundary=curb | (valid & ~road))
 
     layers = np.zeros((len(classes), H, W), np.float32)
     evidence = {"drivable_area": road, "walkway": walk, "divider": marks.divider,

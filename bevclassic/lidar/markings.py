@@ -44,10 +44,17 @@ class MarkingConfig:
     #: this fraction of it (stripes and gaps; a solid patch is an arrow or a stop bar)
     crossing_min_stripes: int = 2
     crossing_max_fill: float = 0.75
+    #: ... and its paint is this wide in its narrowest direction, metres (a crossing is
+    #: 3-4 m deep and spans the road; a double centre line is ~1 m wide however long)
+    crossing_min_width_m: float = 2.5
     #: Hough segments: votes, minimum length (px), largest gap bridged (px)
     hough_votes: int = 6
     divider_min_px: int = 8
     divider_gap_px: int = 10
+    #: paint lines this close to the road's edge (a curb or observed non-road) are edge
+    #: lines, which the map classes do not count as dividers (nuScenes, the synthetic
+    #: towns), metres; 0 keeps them
+    edge_line_m: float = 1.2
     #: stop lines: within this angle of the ego's lateral axis, degrees, and this long, px
     stop_max_angle_deg: float = 20.0
     stop_min_px: int = 5
@@ -106,8 +113,13 @@ def normalize_intensity(cloud: PointCloud, hgt: np.ndarray, is_ground: np.ndarra
     return score
 
 
-def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: MarkingConfig | None = None) -> Markings:
-    """Paint cells -> divider / crossing / stop-line layers (all (H, W) bool)."""
+def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: MarkingConfig | None = None,
+                    boundary: np.ndarray | None = None) -> Markings:
+    """Paint cells -> divider / crossing / stop-line layers (all (H, W) bool).
+
+    ``boundary``: optional (H, W) bool, cells known to be the road's edge or beyond it
+    (curbs, observed non-road); dividers within ``edge_line_m`` of it are edge lines.
+    """
     import cv2
 
     cfg = config or MarkingConfig()
@@ -136,7 +148,11 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
         # stripes: several separate paint blobs with gaps between them, not one solid patch
         pieces = len(np.unique(paint_lab[region & paint]))
         fill = (paint & region).sum() / area
-        if pieces >= cfg.crossing_min_stripes and fill <= cfg.crossing_max_fill:
+        if pieces < cfg.crossing_min_stripes or fill > cfg.crossing_max_fill:
+            continue
+        pr, pc = np.nonzero(region & paint)
+        (_, _), (rw, rh), _ = cv2.minAreaRect(np.c_[pc, pr].astype(np.float32))
+        if min(rw, rh) + 1 >= cfg.crossing_min_width_m / frame.resolution:
             crossing |= region
     crossing &= near_road
 
@@ -163,5 +179,8 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
             cv2.line(divider, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
             kept.append((x0, y0, x1, y1))
     divider_b = divider.astype(bool) & near_road & ~crossing
+    if boundary is not None and cfg.edge_line_m > 0 and boundary.any():
+        dist = cv2.distanceTransform((~boundary).astype(np.uint8), cv2.DIST_L2, 3) * frame.resolution
+        divider_b &= dist > cfg.edge_line_m
     stop_b = stop.astype(bool) & near_road & ~crossing
     return Markings(paint, divider_b, crossing, stop_b, np.asarray(kept, int).reshape(-1, 4))

@@ -55,6 +55,14 @@ class SimLidarConfig:
     rain_intensity_factor: float = 0.6
     rain_clutter: float = 0.003
 
+    @classmethod
+    def hdl64(cls) -> "SimLidarConfig":
+        """A 64-beam sensor like a Velodyne HDL-64E (KITTI) or the two stacked 32-beam
+        units of Argoverse 2: -24.9..+2 deg (0.43 deg between beams), 0.2 deg azimuth
+        (~110k returns per sweep, as the real AV2 sweeps). The default is a 32-beam
+        HDL-32E like nuScenes' (-30..+10 deg, 1.3 deg between beams)."""
+        return cls(n_beams=64, min_elevation_deg=-24.9, max_elevation_deg=2.0, azimuth_step_deg=0.2)
+
 
 def _lookup(grid: np.ndarray, frame, xy: np.ndarray, fill: float) -> np.ndarray:
     rc = frame.rowcol(xy)
