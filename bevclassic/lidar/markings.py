@@ -47,14 +47,19 @@ class MarkingConfig:
     #: ... and its paint is this wide in its narrowest direction, metres (a crossing is
     #: 3-4 m deep and spans the road; a double centre line is ~1 m wide however long)
     crossing_min_width_m: float = 2.5
-    #: Hough segments: votes, minimum length (px), largest gap bridged (px)
+    #: Hough segments: votes, minimum length (px), largest gap bridged (px; 12 m: the ring
+    #: spacing of a 32-beam lidar at ~30 m, checked by ``divider_fill``)
     hough_votes: int = 6
     divider_min_px: int = 8
-    divider_gap_px: int = 10
+    divider_gap_px: int = 24
     #: paint lines this close to the road's edge (a curb or observed non-road) are edge
     #: lines, which the map classes do not count as dividers (nuScenes, the synthetic
     #: towns), metres; 0 keeps them
     edge_line_m: float = 1.2
+    #: a divider segment: of the cells along it (+-1 px) that have ground returns, at least
+    #: this fraction is paint (a line through scattered bright returns is mostly asphalt);
+    #: this lets the Hough gap bridge sparse rings without inventing lines
+    divider_fill: float = 0.5
     #: stop lines: within this angle of the ego's lateral axis, degrees, and this long, px
     stop_max_angle_deg: float = 20.0
     stop_min_px: int = 5
@@ -113,6 +118,15 @@ def normalize_intensity(cloud: PointCloud, hgt: np.ndarray, is_ground: np.ndarra
     return score
 
 
+def _line_fill(x0, y0, x1, y1, paint3: np.ndarray, seen3: np.ndarray) -> float:
+    """Fraction of the observed cells along a segment (+-1 px) that are paint."""
+    n = int(max(abs(x1 - x0), abs(y1 - y0))) + 1
+    cols = np.linspace(x0, x1, n).round().astype(int)
+    rows = np.linspace(y0, y1, n).round().astype(int)
+    seen = seen3[rows, cols]
+    return float(paint3[rows, cols][seen].mean()) if seen.any() else 0.0
+
+
 def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: MarkingConfig | None = None,
                     boundary: np.ndarray | None = None) -> Markings:
     """Paint cells -> divider / crossing / stop-line layers (all (H, W) bool).
@@ -162,6 +176,9 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
     segs = np.zeros((0, 4), int) if segs is None else segs.reshape(-1, 4)
     divider = np.zeros((H, W), np.uint8)
     stop = np.zeros((H, W), np.uint8)
+    k3 = np.ones((3, 3), np.uint8)
+    paint3 = cv2.dilate(paint.astype(np.uint8), k3).astype(bool)
+    seen3 = cv2.dilate((stats.ground_count > 0).astype(np.uint8), k3).astype(bool)
     kept = []
     for x0, y0, x1, y1 in segs:
         length = float(np.hypot(x1 - x0, y1 - y0))
@@ -175,7 +192,7 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
                 cv2.line(stop, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
                 kept.append((x0, y0, x1, y1))
                 continue
-        if length >= cfg.divider_min_px:
+        if length >= cfg.divider_min_px and _line_fill(x0, y0, x1, y1, paint3, seen3) >= cfg.divider_fill:
             cv2.line(divider, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
             kept.append((x0, y0, x1, y1))
     divider_b = divider.astype(bool) & near_road & ~crossing
