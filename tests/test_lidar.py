@@ -155,7 +155,7 @@ class _Street:
     frame: MapFrame
 
 
-def _street(slope=0.0) -> _Street:
+def _street(slope=0.0, edge_lines=False) -> _Street:
     frame = MapFrame((-100.0, -100.0, 100.0, 100.0), 0.5)
     H, W = frame.shape
     c = frame.pixel_center(*np.meshgrid(np.arange(H), np.arange(W), indexing="ij"))
@@ -166,11 +166,13 @@ def _street(slope=0.0) -> _Street:
     obst = np.where(np.abs(y) >= 12, 8.0, 0.0)
     obst[(x > 10) & (x < 14.5) & (y > 3.2) & (y < 4.9)] = 1.5
     obst[(x > -25) & (x < -20.5) & (y < -3.2) & (y > -4.9)] = 1.5
-    paint = (np.abs(y) < 0.2) & ((x % 9.0) < 3.0)
+    divider = (np.abs(y) < 0.3) & ((x % 9.0) < 3.0)  # one pixel row each side of y = 0
+    # solid edge lines 0.4 m inside the curbs: paint, but not a divider (as in the towns)
+    paint = divider | ((np.abs(np.abs(y) - 4.6) < 0.2) if edge_lines else False)
     layers = np.zeros((len(CLASSES),) + frame.shape, bool)
     layers[CLASSES.index("drivable_area")] = road
     layers[CLASSES.index("walkway")] = walk
-    layers[CLASSES.index("divider")] = paint
+    layers[CLASSES.index("divider")] = divider
     return _Street(MapRaster(layers, CLASSES, frame), ground.astype(np.float32), obst.astype(np.float32),
                    paint, frame)
 
@@ -195,6 +197,22 @@ def test_simulated_street_drivable_and_walkway(slope):
     assert out.raster.valid[behind].mean() < 0.05
     # obstacles (buildings, the two parked cars) are found where they are
     assert out.obstacle.sum() > 50
+
+
+def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not():
+    town = _street(edge_lines=True)
+    pose = Pose2D(0.0, -2.0, 0.0)
+    out = lidar_bev(simulate_sweep(town, pose, rng=np.random.default_rng(4)), frame=FRAME)
+    ego = FRAME.pixel_centers_ego()
+    div = out.raster.layer("divider") >= 0.5
+    lateral = ego[..., 1][div] + pose.y * 0 - 2.0  # ego y -> street y (the ego is 2 m right of the centre)
+    # the dashed centre line (street y = 0, ego y = +2) is found over tens of metres ...
+    on_centre = np.abs(ego[..., 1][div] - 2.0) < 1.0
+    assert on_centre.sum() >= 40, on_centre.sum()
+    assert np.ptp(ego[..., 0][div][on_centre]) >= 30.0
+    # ... and the bright edge lines (ego y = -2.6 and +6.6) are not dividers
+    assert on_centre.mean() >= 0.8, np.round(lateral[~on_centre], 1)
+    assert out.markings.paint[np.abs(np.abs(ego[..., 1] - 2.0) - 4.6) < 0.5].sum() > 20  # seen as paint
 
 
 def test_simulated_rain_degrades_gracefully():

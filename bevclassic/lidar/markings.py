@@ -57,9 +57,10 @@ class MarkingConfig:
     #: towns), metres; 0 keeps them
     edge_line_m: float = 1.2
     #: a divider segment: of the cells along it (+-1 px) that have ground returns, at least
-    #: this fraction is paint (a line through scattered bright returns is mostly asphalt);
+    #: this fraction is paint (a dashed line: 1/3; a line through scattered bright returns is
+    #: mostly asphalt);
     #: this lets the Hough gap bridge sparse rings without inventing lines
-    divider_fill: float = 0.5
+    divider_fill: float = 0.25
     #: stop lines: within this angle of the ego's lateral axis, degrees, and this long, px
     stop_max_angle_deg: float = 20.0
     stop_min_px: int = 5
