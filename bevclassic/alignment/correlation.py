@@ -7,6 +7,19 @@ then 0.5 m/px) in a small window of positions and headings around each, and the
 final peak is interpolated to sub-pixel position and sub-degree heading by
 parabolic fits.
 
+* Search region: ego positions inside the 3x3 block around the candidate cell
+  (clipped at the window edge, never rescaled); the map evidence is the window
+  around the block (the query reaches ~71 m beyond its centre); outside the window
+  the map is unknown and filled neutrally (see ``_search``).
+* Seeds: with ``candidate.pose`` / ``candidate.headings`` level 0 sweeps only
+  ``+-seed_span_deg`` around each seed heading, and the best level-0 peak within
+  ``seed_radius_m`` of the candidate's position is always refined to the last
+  level (coarse levels can prefer a mode that slides along a curved road and that
+  only the finest level rejects). Without seeds all headings are swept.
+* Unknown query pixels do not count (masked NCC, :mod:`._ncc`); the multi-class
+  score is the joint NCC of the stacked (optionally weighted) classes.
+* Cost: about 100-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
+
 Confidence
 ----------
 ``confidence = clip((1 - second / best) / CONFIDENCE_SCALE, 0, 1)`` where ``best``
@@ -25,7 +38,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..geometry import MapFrame, Pose2D, wrap_angle
+from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -59,7 +72,7 @@ class _Level:
     resolution: float
     layers: np.ndarray
     valid: np.ndarray
-    qframe: object
+    qframe: EgoFrame
     canvas: MapFrame
     blur_m: float = 0.0
 
