@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from collections import defaultdict
@@ -51,7 +52,8 @@ def parse_aligner(spec: str) -> tuple[str, dict]:
     """``name`` or ``name:key=value,key=value`` (values parsed as JSON when possible)."""
     name, _, rest = spec.partition(":")
     opts = {}
-    for item in filter(None, rest.split(",")):
+    # a comma starts a new option only when "key=" follows (values may hold commas: [1.0,0.5])
+    for item in filter(None, re.split(r",(?=\w+=)", rest)):
         k, _, v = item.partition("=")
         try:
             opts[k] = json.loads(v)
