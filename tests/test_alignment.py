@@ -220,3 +220,26 @@ def test_transform_check_rejects_scale_and_shear():
     mirrored = t @ np.diag([-1.0, 1.0, 1.0])
     assert "mirror" in pose_from_transform(mirrored, qf, mf).reason_not_rigid(max_scale_error=0.5,
                                                                              max_skew_deg=5)
+
+
+@pytest.mark.parametrize("name", ["correlation", "ecc"])
+def test_map_coarser_than_the_finest_search_level(town, name):
+    """A 1 m/px map (finer search levels than the map) still aligns: the canvas must be
+    whole pixels at both resolutions."""
+    from bevclassic.raster import MapRaster
+
+    pose = _rich_pose(town, 7)
+    coarse = MapRaster(town.map.layers[:, ::2, ::2], town.map.classes,
+                       MapFrame(town.map.frame.bounds, 1.0))
+    x0 = math.floor(pose.x - 230.0)
+    y0 = math.floor(pose.y - 270.0)
+    b = coarse.bounds
+    win = (min(max(x0, b[0]), b[2] - 500.0), min(max(y0, b[1]), b[3] - 500.0))
+    win = win + (win[0] + 500.0, win[1] + 500.0)
+    window, grid = coarse.crop(win), SearchGrid(win, 10)
+    query = render_query(coarse, pose, EgoFrame.square(100.0, 1.0))
+    res = registry.create("aligner", name).align(query, window, grid,
+                                                 Candidate(grid.cell_of(pose.xy), 1.0))
+    assert res.ok, res.reason
+    assert res.pose.distance(pose) < 1.0
+    assert math.degrees(res.pose.yaw_error(pose)) < 1.0

@@ -140,7 +140,9 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
     """
     wf = window.frame
     origin = (wf.bounds[0], wf.bounds[1])
-    bounds = snap_bounds(bounds, origin, resolution)
+    # The canvas must be whole pixels both at ``resolution`` and at the window's own
+    # resolution (it is filled from the window first): snap to the coarser of the two.
+    bounds = snap_bounds(bounds, origin, max(resolution, wf.resolution))
     frame = MapFrame(bounds, resolution)
     # the same canvas at the window's own resolution, filled from the window crop
     base = MapFrame(bounds, wf.resolution)
