@@ -30,7 +30,6 @@ from typing import Literal
 import numpy as np
 import scipy.fft as sfft
 
-from ..geometry import MapFrame
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
