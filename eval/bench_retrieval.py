@@ -53,13 +53,9 @@ def _town(seed: int, style: str):
 
 
 def _make_retriever(method: str, options: dict):
-    from bevclassic import retrieval  # noqa: F401  registers the built-ins
-    from bevclassic.config import from_mapping
-    from bevclassic.registry import _registry  # the retrieval package alone, so a broken
-    # optional plugin package cannot stop the benchmark
+    from bevclassic.registry import create
 
-    cls = _registry["retriever"][method].cls
-    return cls(from_mapping(cls.Config, options, where=f"retriever[{method}]"))
+    return create("retriever", method, options)
 
 
 def run_job(job: dict) -> list[dict]:
