@@ -205,13 +205,13 @@ def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not():
     out = lidar_bev(simulate_sweep(town, pose, rng=np.random.default_rng(4)), frame=FRAME)
     ego = FRAME.pixel_centers_ego()
     div = out.raster.layer("divider") >= 0.5
-    lateral = ego[..., 1][div] + pose.y * 0 - 2.0  # ego y -> street y (the ego is 2 m right of the centre)
+    street_y = ego[..., 1][div] + pose.y  # yaw 0: street y = ego y + the ego's y
     # the dashed centre line (street y = 0, ego y = +2) is found over tens of metres ...
     on_centre = np.abs(ego[..., 1][div] - 2.0) < 1.0
     assert on_centre.sum() >= 40, on_centre.sum()
     assert np.ptp(ego[..., 0][div][on_centre]) >= 30.0
     # ... and the bright edge lines (ego y = -2.6 and +6.6) are not dividers
-    assert on_centre.mean() >= 0.8, np.round(lateral[~on_centre], 1)
+    assert on_centre.mean() >= 0.8, np.round(street_y[~on_centre], 1)
     assert out.markings.paint[np.abs(np.abs(ego[..., 1] - 2.0) - 4.6) < 0.5].sum() > 20  # seen as paint
 
 
