@@ -26,6 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from ._io import load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
@@ -269,12 +270,7 @@ class Dataset:
 
     def _read_header(self) -> DatasetHeader:
         path = self.root / "dataset.json"
-        if not path.is_file():
-            raise DatasetError("file not found (every dataset needs a header)", file=path)
-        try:
-            d = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"malformed JSON ({e.msg})", file=path, line=e.lineno) from None
+        d = load_json(path, what="dataset header (every dataset needs one)", error=DatasetError)
         if not isinstance(d, Mapping):
             raise DatasetError("must be a JSON object", file=path)
         if d.get("format") != FORMAT_NAME:
@@ -323,10 +319,7 @@ class Dataset:
             raise DatasetError(f"map raster not found: {png}", **src)
         if not sidecar.is_file():
             raise DatasetError(f"georeference sidecar not found: {sidecar}", **src)
-        try:
-            d = json.loads(sidecar.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"malformed JSON ({e.msg})", file=sidecar, line=e.lineno) from None
+        d = load_json(sidecar, what="georeference sidecar", error=DatasetError)
         if not isinstance(d, Mapping):
             raise DatasetError("must be a JSON object", file=sidecar)
         for k in ("resolution_m", "bounds"):

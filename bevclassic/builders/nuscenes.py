@@ -29,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 
+from .._io import load_json
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
 from ..geometry import EgoFrame, Pose2D
@@ -98,12 +99,7 @@ class _Tables:
         self.files = {}
         for name in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log"):
             path = self.dir / f"{name}.json"
-            if not path.is_file():
-                raise InputError("nuScenes table not found", file=path)
-            try:
-                rows = json.loads(path.read_text(encoding="utf-8"))
-            except json.JSONDecodeError as e:
-                raise InputError(f"malformed JSON ({e.msg})", file=path, line=e.lineno) from None
+            rows = load_json(path, what="nuScenes table")
             if not isinstance(rows, list):
                 raise InputError("a nuScenes table must be a JSON list of records", file=path)
             self.files[name] = path

@@ -10,7 +10,6 @@ Conventions
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .._io import load_json
 from ..errors import InputError
 
 __all__ = ["Camera", "read_image", "cameras_from_sensors", "nuscenes_rig", "NUSCENES_CAMERAS"]
@@ -197,12 +197,7 @@ def nuscenes_rig(calib_path: str | Path, *, names: Sequence[str] = NUSCENES_CAME
     ``lidar_file`` (path).
     """
     path = Path(calib_path)
-    if not path.is_file():
-        raise InputError("calibration file not found", file=path)
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise InputError(f"malformed JSON ({e.msg})", file=path, line=e.lineno) from None
+    d = load_json(path, what="calibration file")
     cams, files, l2c = {}, {}, {}
     for name in names:
         c = d.get("cameras", {}).get(name)

@@ -1,25 +1,16 @@
 """Shared helpers of the JSON-based readers."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Mapping
 
+from .._io import load_json as _load_json
 from ..errors import InputError
 
 
 def load_json(path: str | Path) -> Any:
-    """Parse a JSON file; a missing file or malformed JSON names the file and line."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("map file not found", file=path)
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise InputError(f"malformed JSON ({e.msg} at line {e.lineno} column {e.colno})",
-                         file=path, line=e.lineno) from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"not a UTF-8 text file ({e.reason})", file=path) from None
+    """Parse a map JSON file; a missing file or malformed JSON names the file and line."""
+    return _load_json(path, what="map file")
 
 
 def require_key(d: Any, key: str, *, file, where: str) -> Any:
