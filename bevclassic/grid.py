@@ -42,10 +42,26 @@ class SearchGrid:
         x0, y0, x1, y1 = self.window
         if not (x0 <= x <= x1 and y0 <= y <= y1):
             raise ValueError(f"point ({x:.2f}, {y:.2f}) is outside the window {self.window}")
+        row, col = self.cells_of(np.array([x, y]), clip=True)
+        return (int(row), int(col))
+
+    def cells_of(self, xy, *, clip: bool = False) -> np.ndarray:
+        """(row, col) of the cells holding world points ``xy`` (..., 2) -> (..., 2) int.
+
+        A point on a boundary between cells belongs to the cell east / south of it (a
+        1e-9 cell tolerance absorbs float noise of points computed on a lattice), except on
+        the window's far edges, which belong to the last cell. With ``clip`` points outside
+        the window are clamped to the nearest cell; otherwise they raise.
+        """
+        xy = np.asarray(xy, dtype=float)
+        x0, y0, x1, y1 = self.window
+        if not clip and np.any((xy[..., 0] < x0) | (xy[..., 0] > x1) | (xy[..., 1] < y0) | (xy[..., 1] > y1)):
+            raise ValueError(f"points outside the window {self.window}")
         cw, ch = self.cell_size
-        col = min(self.cells - 1, int((x - x0) // cw))
-        row = min(self.cells - 1, int((y1 - y) // ch))
-        return (row, col)
+        n = self.cells
+        cols = np.clip(np.floor((xy[..., 0] - x0) / cw + 1e-9), 0, n - 1)
+        rows = np.clip(np.floor((y1 - xy[..., 1]) / ch + 1e-9), 0, n - 1)
+        return np.stack([rows, cols], -1).astype(int)
 
     def contains(self, xy) -> bool:
         x0, y0, x1, y1 = self.window

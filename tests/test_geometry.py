@@ -134,3 +134,15 @@ def test_render_query_at_the_map_corner_marks_outside_pixels_unknown():
     assert q.valid[:100, :100].mean() > 0.98 and not q.valid[100:, :].any() and not q.valid[:, 100:].any()
     far = render_query(m, Pose2D(-500.0, -500.0, 1.0), ego)
     assert not far.valid.any() and not far.layers.any()
+
+
+def test_grid_cells_of_matches_cell_of_and_clips():
+    g = SearchGrid((100.0, 200.0, 600.0, 700.0), 10)
+    rng = np.random.default_rng(5)
+    xy = rng.uniform([100, 200], [600, 700], (500, 2))
+    vec = g.cells_of(xy)
+    assert all(tuple(v) == g.cell_of(p) for v, p in zip(vec, xy))
+    assert tuple(g.cells_of(np.array([99.0, 701.0]), clip=True)) == (0, 0)
+    assert tuple(g.cells_of(np.array([150.0 - 1e-12, 650.0])) ) == (1, 1)  # float noise at a boundary
+    with pytest.raises(ValueError, match="outside"):
+        g.cells_of(np.array([[99.0, 300.0]]))

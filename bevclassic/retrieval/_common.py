@@ -51,12 +51,10 @@ class Positions:
         ox, oy = (x0, y1) if origin is None else (float(origin[0]), float(origin[1]))
         h = int(math.floor((oy - y0) / resolution + 1e-6)) + 1
         w = int(math.floor((x1 - ox) / resolution + 1e-6)) + 1
-        cw, ch = grid.cell_size
-        n = grid.cells
         xs = ox + np.arange(w) * resolution
         ys = oy - np.arange(h) * resolution
-        cols = np.clip(np.floor((xs - x0) / cw + 1e-9), 0, n - 1).astype(int)
-        rows = np.clip(np.floor((y1 - ys) / ch + 1e-9), 0, n - 1).astype(int)
+        cols = grid.cells_of(np.stack([xs, np.full(w, y1)], -1), clip=True)[:, 1]
+        rows = grid.cells_of(np.stack([np.full(h, x0), ys], -1), clip=True)[:, 0]
         return cls(grid, (ox, oy), float(resolution), (h, w), rows, cols)
 
     def world(self, i, j) -> np.ndarray:
