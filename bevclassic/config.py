@@ -115,12 +115,29 @@ def from_mapping(cls, data: Mapping | None, *, where: str = "config"):
             close = difflib.get_close_matches(key, list(known), n=1)
             hint = f"; did you mean '{close[0]}'?" if close else ""
             raise ConfigError(f"{where}: unknown key '{key}'{hint} (valid: {', '.join(sorted(known))})")
-        kwargs[key] = _coerce(value, hints[key], f"{where}.{key}")
+        kwargs[key] = _coerce(_merge_onto_default(known[key], value), hints[key], f"{where}.{key}")
     try:
         obj = cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from e
     return obj
+
+
+def _merge_onto_default(f: dataclasses.Field, value: Any) -> Any:
+    """A partial mapping for a nested-dataclass field is applied on top of that field's own
+    default, so ``night.camera.divider=0.2`` keeps the other night weights instead of
+    resetting them to the nested class' generic defaults."""
+    if not isinstance(value, Mapping):
+        return value
+    if f.default_factory is not dataclasses.MISSING:
+        default = f.default_factory()
+    elif f.default is not dataclasses.MISSING:
+        default = f.default
+    else:
+        return value
+    if not dataclasses.is_dataclass(default) or isinstance(default, type):
+        return value
+    return apply_overrides(to_mapping(default), value)
 
 
 def to_mapping(obj) -> Any:
