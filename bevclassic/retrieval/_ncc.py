@@ -6,11 +6,13 @@ top-left corner on map pixel ``(i, j)``.
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 import scipy.fft as sfft
 
-__all__ = ["rspectrum", "template_spectrum", "masked_ncc", "combine", "matched_filter",
-           "local_normalize"]
+__all__ = ["rspectrum", "template_spectrum", "masked_ncc", "masked_ncc_local", "combine", "matched_filter",
+           "matched_filter_quarter", "local_normalize"]
 
 
 def rspectrum(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -100,6 +102,96 @@ def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, 
     return out
 
 
+def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
+                     span: int, groups: np.ndarray | None = None, known: np.ndarray | None = None,
+                     min_var: float = 1e-4) -> np.ndarray:
+    """:func:`masked_ncc` over a few offsets, by direct sums instead of FFTs.
+
+    With ``span x span`` offsets per template the sums are small matrix products,
+    cheaper than three (or ``3 + 2K + 1``) padded FFT correlations per channel.
+
+    Parameters
+    ----------
+    patches : (P, K, S + span - 1, S + span - 1) float32 map channels around each hypothesis
+        (zero where the map is unknown)
+    which : (R,) int, patch of each template
+    vals, wts, groups : as in :func:`masked_ncc`
+    span : int, offsets per axis
+    known : (P, S + span - 1, S + span - 1) float32, optional
+        Where the map is known (1) around each hypothesis; as ``map_valid_spec`` of
+        :func:`masked_ncc`.
+
+    Returns
+    -------
+    (R, K, span, span) float32, equal to :func:`masked_ncc` up to rounding.
+    """
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    r_n, k_n, s, _ = vals.shape
+    o = span * span
+    wg = wts if wts.ndim == 4 else wts[:, None]
+    if wg.shape[1] == 1:
+        w4 = np.broadcast_to(wg, vals.shape)
+    else:
+        w4 = wg[:, np.arange(wg.shape[1]) if groups is None else np.asarray(groups)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        qq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).astype(np.float32)
+    a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
+    if known is not None:
+        nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
+
+    def flat(x, sel):  # (n, K, S, S) -> (K, S*S, n)
+        return np.ascontiguousarray(x[sel].reshape(len(sel), k_n, s * s).transpose(1, 2, 0))
+
+    def back(x):  # (K, O, n) -> (n, K, O)
+        return x.transpose(2, 0, 1)
+
+    for p in np.unique(which):
+        sel = np.flatnonzero(which == p)
+        n = len(sel)
+        win = sliding_window_view(np.asarray(patches[p], np.float32), (s, s), axis=(1, 2)).reshape(k_n, o, s * s)
+        tv, tw = flat(vals, sel), flat(w4, sel)
+        ab = _small_matmul(win, np.concatenate([tv, tw], -1))  # (K, O, 2n)
+        a[sel], b[sel] = back(ab[..., :n]), back(ab[..., n:])
+        b2[sel] = back(_small_matmul(win * win, tw))
+        if known is not None:
+            kw = sliding_window_view(np.asarray(known[p], np.float32), (s, s)).reshape(1, o, s * s)
+            kk = _small_matmul(kw, np.concatenate([tw, tv, flat(qq, sel)], -1))  # (K, O, 3n)
+            nn[sel], sq[sel], qsq[sel] = back(kk[..., :n]), back(kk[..., n:2 * n]), back(kk[..., 2 * n:])
+    shape = (r_n, k_n, span, span)
+    a, b, b2 = a.reshape(shape), b.reshape(shape), b2.reshape(shape)
+    if known is None:
+        nn = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)[..., None, None].astype(np.float32)
+        sq = vals.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
+        qsq = qq.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
+    else:
+        nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
+    num = a - sq / nn * b
+    var_m = b2 - b * b / nn
+    var_q = qsq - sq * sq / nn
+    ok = (var_m > min_var * nn) & (var_q > min_var * nn)
+    den = np.sqrt(np.maximum(var_m, 1e-12) * np.maximum(var_q, 1e-12))
+    out = np.where(ok, num / den, 0.0).astype(np.float32)
+    if known is not None:
+        out *= np.clip(nn / np.maximum(w4.sum((2, 3))[..., None, None], 1e-6), 0.0, 1.0)
+    return out
+
+
+def _small_matmul(x: np.ndarray, y: np.ndarray, max_work: int = 1 << 18) -> np.ndarray:
+    """``x @ y`` over (B, M, N) x (B, N, L), in chunks of the inner axis.
+
+    Each product is kept below ``max_work`` multiply-adds: OpenBLAS runs such small
+    products on the calling thread, while larger ones wake its thread pool, whose
+    start-up and spinning cost several times the product itself at these sizes (and
+    oversubscribes cores already used by a process pool).
+    """
+    step = max(64, max_work // max(1, x.shape[1] * y.shape[2]))
+    out = np.matmul(x[..., :step], y[:, :step])
+    for i in range(step, x.shape[2], step):
+        out += np.matmul(x[..., i:i + step], y[:, i:i + step])
+    return out
+
+
 def combine(ncc: np.ndarray, weights: np.ndarray, active: np.ndarray) -> np.ndarray:
     """Weighted mean over the channel axis (axis 1) of the active channels."""
     w = np.where(active, weights, 0.0).astype(np.float32)
@@ -139,6 +231,49 @@ def matched_filter(map_hat_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, 
     -------
     (R, oh, ow) float32, roughly NCC-scaled.
     """
+    q = _matched_templates(vals, wts, weights, active, groups)
+    spec = template_spectrum(q, fft_shape)
+    total = np.einsum("rkij,kij->rij", spec, map_hat_spec)
+    return sfft.irfft2(total, s=fft_shape, workers=1)[:, :out_shape[0], :out_shape[1]].astype(np.float32)
+
+
+def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple[int, int], vals: np.ndarray,
+                           wts: np.ndarray, weights: np.ndarray, active: np.ndarray, *, out_shape,
+                           groups: np.ndarray | None = None) -> np.ndarray:
+    """:func:`matched_filter` for the templates and their 90, 180, 270 deg rotations.
+
+    Correlating ``rot90(T, k)`` with the map equals correlating ``T`` with
+    ``rot90(map, -k)`` and turning the result back, so only a quarter of the
+    template spectra are computed. ``map_hat_specs[k]`` is the spectrum of
+    ``rot90(map, -k)`` (``k = 0..3``) at its own shape, ``map_shape`` the ``(H, W)``
+    of the unrotated map canvas (also the FFT size, as in :func:`matched_filter`).
+
+    Returns
+    -------
+    (4 R, oh, ow) float32; row ``k R + r`` is template ``r`` turned by ``k x 90 deg``
+    counter-clockwise (``np.rot90`` of the template).
+    """
+    q = _matched_templates(vals, wts, weights, active, groups)
+    s = q.shape[-1]
+    h, w = map_shape
+    oh, ow = out_shape
+    spec = {}
+    out = np.empty((4 * q.shape[0], oh, ow), np.float32)
+    for k in range(4):
+        shape = (h, w) if k % 2 == 0 else (w, h)
+        if shape not in spec:
+            spec[shape] = template_spectrum(q, shape)
+        total = np.einsum("rkij,kij->rij", spec[shape], map_hat_specs[k])
+        full = np.rot90(sfft.irfft2(total, s=shape, workers=1), k, axes=(-2, -1))
+        # turning the canvas moves the template's top-left corner to another corner
+        r0 = s - 1 if k in (1, 2) else 0
+        c0 = s - 1 if k in (2, 3) else 0
+        out[k * q.shape[0]:(k + 1) * q.shape[0]] = full[:, r0:r0 + oh, c0:c0 + ow]
+    return out
+
+
+def _matched_templates(vals, wts, weights, active, groups) -> np.ndarray:
+    """Zero-mean, unit-variance, channel-weighted templates (R, K, S, S) of the matched filter."""
     wg = wts if wts.ndim == 4 else wts[:, None]
     w4 = wg if groups is None or wg.shape[1] == 1 else wg[:, np.asarray(groups)]
     n = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)  # (R, K or 1)
@@ -149,7 +284,4 @@ def matched_filter(map_hat_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, 
     cw = np.where(active, weights, 0.0)
     cw = cw / max(cw.sum(), 1e-12)
     scale = (cw[None, :] / (sd * n)).astype(np.float32)  # (R, K)
-    q = (vals - mu[..., None, None].astype(np.float32) * w4) * scale[..., None, None]
-    spec = template_spectrum(q, fft_shape)
-    total = np.einsum("rkij,kij->rij", spec, map_hat_spec)
-    return sfft.irfft2(total, s=fft_shape, workers=1)[:, :out_shape[0], :out_shape[1]].astype(np.float32)
+    return (vals - mu[..., None, None].astype(np.float32) * w4) * scale[..., None, None]

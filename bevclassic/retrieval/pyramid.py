@@ -5,7 +5,9 @@
    unit-variance per channel over its observed pixels, the map channels are
    whitened once per window by their local mean and spread
    (:func:`~bevclassic.retrieval._ncc.local_normalize`), and all channels are summed
-   in the Fourier domain, so a heading costs one inverse FFT. Boundaries are
+   in the Fourier domain, so a heading costs one inverse FFT; template spectra are
+   computed for a quarter of the headings and correlated with the map turned by
+   0, 90, 180 and 270 deg. Boundaries are
    softened more here (``coarse_edge_sigma_m``) than at the fine level: with sharp
    boundaries a 4 m / 10 deg lattice steps over the true peak (on the tuning seeds
    this alone moved clean top-1x1 from 90 % to 98 %).
@@ -14,8 +16,8 @@
    symmetric junction keeps both of its 180 / 90 deg readings).
 3. **Fine** (default 2 m/px): for every (peak, heading) pair, the exact per-channel
    masked NCC of :mod:`~bevclassic.retrieval.correlation` over +-``fine_search_m``
-   and +-``fine_span_deg`` around it, batched into one FFT call; sub-pixel and
-   sub-step peaks by parabola.
+   and +-``fine_span_deg`` around it, as direct sums (small matrix products: only
+   a few offsets per template); sub-pixel and sub-step peaks by parabola.
 
 Grid cells holding a refined hypothesis get its fine score; the other cells get
 their coarse score mapped onto the fine scale by a least-squares line through the
@@ -29,7 +31,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.fft as sfft
 
 from ..geometry import MapFrame
 from ..grid import SearchGrid
@@ -38,7 +39,8 @@ from ..registry import register
 from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
-from ._ncc import combine, local_normalize, masked_ncc, matched_filter, rspectrum
+from ._ncc import (combine, local_normalize, masked_ncc_local, matched_filter, matched_filter_quarter,
+                   rspectrum)
 from .correlation import build_candidates, default_channels
 
 __all__ = ["PyramidRetriever", "PyramidIndex"]
@@ -60,6 +62,8 @@ class PyramidIndex:
         The fine canvas is padded by half a template plus ``fine_extra`` pixels.
     fine_extra : int
     coarse_spec : complex64 spectrum of ``coarse``
+    coarse_spec_quarter : tuple of 4 complex64 spectra of ``rot90(coarse, -k)``, k = 0..3
+        (the coarse stage turns the map instead of computing 3/4 of the template spectra)
     """
 
     grid: SearchGrid
@@ -73,14 +77,17 @@ class PyramidIndex:
     fine_pad: int
     fine_extra: int
     coarse_spec: np.ndarray = field(repr=False)
+    coarse_spec_quarter: tuple[np.ndarray, ...] = field(repr=False)
 
     method = "pyramid"
 
     @classmethod
     def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine, fine_valid, fine_frame, fine_pad,
               fine_extra) -> "PyramidIndex":
+        turned = [np.ascontiguousarray(np.rot90(coarse, -k, axes=(1, 2))) for k in range(4)]
+        quarter = tuple(rspectrum(t, t.shape[1:]) for t in turned)
         return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, fine_valid, fine_frame,
-                   fine_pad, fine_extra, rspectrum(coarse, coarse.shape[1:]))
+                   fine_pad, fine_extra, quarter[0], quarter)
 
     def positions(self, level: str) -> C.Positions:
         frame, pad = (self.coarse_frame, self.coarse_pad) if level == "coarse" else \
@@ -195,10 +202,18 @@ class PyramidRetriever:
         yaws = C.yaw_grid(cfg.coarse_rotations)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = self._support(query)
-        vals, wts = F.templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
+        # a template turned by 90 deg is the template of the heading 90 deg further on
+        # (square, centred, disc-supported), so a quarter of the headings suffices
+        quarter = cfg.coarse_rotations % 4 == 0
+        base = yaws[:cfg.coarse_rotations // 4] if quarter else yaws
+        vals, wts = F.templates(qc, base, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
         vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.coarse_resolution)
-        vol = matched_filter(index.coarse_spec, vals, wts, weights, active, groups=groups,
-                             fft_shape=index.coarse.shape[1:], out_shape=pc.shape)
+        if quarter:
+            vol = matched_filter_quarter(index.coarse_spec_quarter, index.coarse.shape[1:], vals, wts, weights,
+                                         active, groups=groups, out_shape=pc.shape)
+        else:
+            vol = matched_filter(index.coarse_spec, vals, wts, weights, active, groups=groups,
+                                 fft_shape=index.coarse.shape[1:], out_shape=pc.shape)
         surface = vol.max(0)
         coarse_cells = C.cell_pool(surface, pc)
 
@@ -235,7 +250,6 @@ class PyramidRetriever:
         offs = np.radians(np.arange(-nrot, nrot + 1) * cfg.fine_step_deg)
         span = 2 * t + 1
         size = sf + 2 * t
-        fft_shape = (sfft.next_fast_len(size, real=True),) * 2
         if not pairs:
             return []
         centres, yaws_all, patches, known = [], [], [], []
@@ -252,22 +266,17 @@ class PyramidRetriever:
             yaws_all.extend(yaw + offs)
         patches = np.stack(patches)
         known = np.stack(known)
-        spec = rspectrum(patches, fft_shape)
-        spec_sq = rspectrum(patches * patches, fft_shape)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         vals, wts = F.templates(qf, yaws_all, resolution=cfg.fine_resolution, size=sf, radius_m=cfg.radius_m)
         vals, wts = F.apply_support(vals, wts, *support, resolution=cfg.fine_resolution)
         score = np.empty((len(which), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
-        for sel in (~edge, edge):  # patches reaching past the map get the map-masked NCC
-            if not sel.any():
-                continue
-            kw = {}
-            if sel is edge:
-                kw["map_valid_spec"] = rspectrum(known, fft_shape)[which[sel]][:, None]
-            ncc = masked_ncc(spec[which[sel]], spec_sq[which[sel]], vals[sel], wts[sel],
-                             fft_shape=fft_shape, out_shape=(span, span), groups=support[1], **kw)
-            score[sel] = combine(ncc, weights, active)
+        # few offsets per template: direct sums are cheaper than padded FFT correlations
+        for sel, kn in ((~edge, None), (edge, known)):  # patches reaching past the map: map-masked NCC
+            if sel.any():
+                ncc = masked_ncc_local(patches, which[sel], vals[sel], wts[sel], span=span, groups=support[1],
+                                       known=kn)
+                score[sel] = combine(ncc, weights, active)
         score = score.reshape(len(pairs), len(offs), span, span)
         out = []
         step = math.radians(cfg.fine_step_deg)

@@ -1,0 +1,52 @@
+"""The fast correlation kernels of the pyramid retriever equal the plain FFT ones."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.fft as sfft
+
+from bevclassic.retrieval._ncc import (masked_ncc, masked_ncc_local, matched_filter, matched_filter_quarter,
+                                       rspectrum)
+
+
+def test_matched_filter_quarter_equals_turned_templates():
+    rng = np.random.default_rng(0)
+    k, s = 3, 8
+    canvas = rng.standard_normal((k, 40, 55)).astype(np.float32)  # not square: both turned shapes
+    t = rng.random((2, k, s, s)).astype(np.float32)
+    w = (rng.random((2, s, s)) > 0.2).astype(np.float32)
+    weights, active = np.array([1.0, 0.5, 2.0]), np.array([True, True, False])
+    turned_t = np.concatenate([np.rot90(t, i, axes=(-2, -1)) for i in range(4)])
+    turned_w = np.concatenate([np.rot90(w, i, axes=(-2, -1)) for i in range(4)])
+    out = (40 - s + 1, 55 - s + 1)
+    ref = matched_filter(rspectrum(canvas, canvas.shape[1:]), turned_t * turned_w[:, None], turned_w, weights,
+                         active, fft_shape=canvas.shape[1:], out_shape=out)
+    specs = []
+    for i in range(4):
+        c = np.ascontiguousarray(np.rot90(canvas, -i, axes=(1, 2)))
+        specs.append(rspectrum(c, c.shape[1:]))
+    got = matched_filter_quarter(specs, canvas.shape[1:], t * w[:, None], w, weights, active, out_shape=out)
+    assert got.shape == ref.shape == (8,) + out
+    np.testing.assert_allclose(got, ref, atol=1e-4 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("with_known", [False, True])
+def test_masked_ncc_local_equals_fft(with_known):
+    rng = np.random.default_rng(1)
+    k, s, span = 4, 20, 5
+    size = s + span - 1
+    known = (rng.random((3, size, size)) > 0.2).astype(np.float32) if with_known else None
+    patches = rng.random((3, k, size, size)).astype(np.float32)
+    if with_known:
+        patches *= known[:, None]
+    which = np.array([0, 2, 2, 1, 0])
+    groups = np.array([0, 1, 0, 1])
+    w = (rng.random((5, 2, s, s)) > 0.3).astype(np.float32)
+    vals = rng.random((5, k, s, s)).astype(np.float32) * w[:, groups]
+    fft_shape = (sfft.next_fast_len(size, real=True),) * 2
+    kw = {"map_valid_spec": rspectrum(known, fft_shape)[which][:, None]} if with_known else {}
+    ref = masked_ncc(rspectrum(patches, fft_shape)[which], rspectrum(patches ** 2, fft_shape)[which], vals, w,
+                     fft_shape=fft_shape, out_shape=(span, span), groups=groups, **kw)
+    got = masked_ncc_local(patches, which, vals, w, span=span, groups=groups, known=known)
+    assert got.shape == ref.shape == (5, k, span, span)
+    np.testing.assert_allclose(got, ref, atol=1e-4)
