@@ -131,7 +131,7 @@ class PyramidRetriever:
         headings_per_peak: int = 2
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
-        max_pairs: int = 20
+        max_pairs: int = 30
         channels: dict[str, float] = field(default_factory=default_channels)
         #: boundary softening at the fine level (sharp: it ranks the final hypotheses)
         edge_sigma_m: float = 1.5
