@@ -91,15 +91,8 @@ def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, 
         nn = np.maximum(_corr(tw, map_valid_spec, fft_shape, out_shape), 1e-3)
         sq = _corr(tv, map_valid_spec, fft_shape, out_shape)
         qsq = _corr(template_spectrum(qq, fft_shape), map_valid_spec, fft_shape, out_shape)
-    num = a - sq / nn * b
-    var_m = b2 - b * b / nn
-    var_q = qsq - sq * sq / nn
-    ok = (var_m > min_var * nn) & (var_q > min_var * nn)
-    den = np.sqrt(np.maximum(var_m, 1e-12) * np.maximum(var_q, 1e-12))
-    out = np.where(ok, num / den, 0.0).astype(np.float32)
-    if map_valid_spec is not None:
-        out *= np.clip(nn / np.maximum(w4.sum((2, 3))[..., None, None], 1e-6), 0.0, 1.0)
-    return out
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, min_var=min_var,
+                             map_partly_known=map_valid_spec is not None)
 
 
 def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
@@ -166,13 +159,22 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
         qsq = qq.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, min_var=min_var,
+                             map_partly_known=known is not None)
+
+
+def _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, *, min_var: float, map_partly_known: bool) -> np.ndarray:
+    """Masked NCC from its correlated moments (Padfield): ``a`` = sum q*m, ``b`` = sum m,
+    ``b2`` = sum m^2, ``nn`` = support, ``sq`` = sum q, ``qsq`` = sum q^2, all over the
+    query's weights ``w4``. Where the map is only partly known under the template, the
+    score is scaled by the known share, so little known map cannot give a high score."""
     num = a - sq / nn * b
     var_m = b2 - b * b / nn
     var_q = qsq - sq * sq / nn
     ok = (var_m > min_var * nn) & (var_q > min_var * nn)
     den = np.sqrt(np.maximum(var_m, 1e-12) * np.maximum(var_q, 1e-12))
     out = np.where(ok, num / den, 0.0).astype(np.float32)
-    if known is not None:
+    if map_partly_known:
         out *= np.clip(nn / np.maximum(w4.sum((2, 3))[..., None, None], 1e-6), 0.0, 1.0)
     return out
 
