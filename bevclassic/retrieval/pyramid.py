@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..geometry import MapFrame
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
@@ -47,6 +48,39 @@ __all__ = ["PyramidRetriever", "PyramidIndex"]
 
 
 @dataclass(frozen=True, eq=False)
+class LocalCanvas:
+    """Map channels for local masked-NCC searches at one resolution (part of the index).
+
+    Attributes
+    ----------
+    channels : (K, H, W) float32 map channels (zero where the map is unknown)
+    valid : (H, W) float32, where the map is known
+    frame : MapFrame of the canvas
+    pad : int, border in pixels: half a template plus ``extra``
+    extra : int, search margin in pixels beyond half a template
+    """
+
+    channels: np.ndarray
+    valid: np.ndarray
+    frame: MapFrame
+    pad: int
+    extra: int
+
+    def positions(self, grid: SearchGrid) -> C.Positions:
+        r = self.frame.resolution
+        return C.Positions.of(grid, r, (self.frame.bounds[0] + self.pad * r, self.frame.bounds[3] - self.pad * r))
+
+    def meta(self) -> dict:
+        return {"bounds": list(self.frame.bounds), "res": self.frame.resolution, "pad": self.pad,
+                "extra": self.extra}
+
+    @classmethod
+    def from_meta(cls, meta: dict, channels: np.ndarray, valid: np.ndarray) -> "LocalCanvas":
+        return cls(channels, valid, MapFrame(tuple(meta["bounds"]), meta["res"]), int(meta["pad"]),
+                   int(meta["extra"]))
+
+
+@dataclass(frozen=True, eq=False)
 class PyramidIndex:
     """What :class:`PyramidRetriever` precomputes per map window (picklable).
 
@@ -56,12 +90,8 @@ class PyramidIndex:
     channels : tuple of str
     coarse : (K, Hc, Wc) float32 whitened map channels on the coarse canvas
     coarse_frame : MapFrame, coarse_pad : int
-    fine : (K, Hf, Wf) float32 map channels on the fine canvas
-    fine_valid : (Hf, Wf) float32, where the map is known on the fine canvas
-    fine_frame : MapFrame, fine_pad : int
-        The fine canvas is padded by half a template plus ``fine_extra`` pixels.
-    fine_extra : int
-    coarse_spec : complex64 spectrum of ``coarse``
+    fine : LocalCanvas at the fine resolution (refines the coarse peaks)
+    final : LocalCanvas at the final resolution (re-ranks the best few places)
     coarse_spec_quarter : tuple of 4 complex64 spectra of ``rot90(coarse, -k)``, k = 0..3
         (the coarse stage turns the map instead of computing 3/4 of the template spectra)
     """
@@ -71,45 +101,50 @@ class PyramidIndex:
     coarse: np.ndarray
     coarse_frame: MapFrame
     coarse_pad: int
-    fine: np.ndarray
-    fine_valid: np.ndarray
-    fine_frame: MapFrame
-    fine_pad: int
-    fine_extra: int
-    coarse_spec: np.ndarray = field(repr=False)
+    fine: LocalCanvas
+    final: LocalCanvas
     coarse_spec_quarter: tuple[np.ndarray, ...] = field(repr=False)
 
     method = "pyramid"
 
+    @property
+    def coarse_spec(self) -> np.ndarray:
+        """Spectrum of ``coarse`` itself."""
+        return self.coarse_spec_quarter[0]
+
     @classmethod
-    def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine, fine_valid, fine_frame, fine_pad,
-              fine_extra) -> "PyramidIndex":
+    def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine: LocalCanvas,
+              final: LocalCanvas) -> "PyramidIndex":
         turned = [np.ascontiguousarray(np.rot90(coarse, -k, axes=(1, 2))) for k in range(4)]
         quarter = tuple(rspectrum(t, t.shape[1:]) for t in turned)
-        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, fine_valid, fine_frame,
-                   fine_pad, fine_extra, quarter[0], quarter)
+        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, final, quarter)
 
     def positions(self, level: str) -> C.Positions:
-        frame, pad = (self.coarse_frame, self.coarse_pad) if level == "coarse" else \
-            (self.fine_frame, self.fine_pad)
-        r = frame.resolution
-        return C.Positions.of(self.grid, r, (frame.bounds[0] + pad * r, frame.bounds[3] - pad * r))
+        if level == "coarse":
+            r = self.coarse_frame.resolution
+            return C.Positions.of(self.grid, r, (self.coarse_frame.bounds[0] + self.coarse_pad * r,
+                                                 self.coarse_frame.bounds[3] - self.coarse_pad * r))
+        return getattr(self, level).positions(self.grid)
 
     def save(self, path: str | Path) -> None:
         meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
                 "coarse_bounds": list(self.coarse_frame.bounds), "coarse_res": self.coarse_frame.resolution,
-                "coarse_pad": self.coarse_pad, "fine_bounds": list(self.fine_frame.bounds),
-                "fine_res": self.fine_frame.resolution, "fine_pad": self.fine_pad,
-                "fine_extra": self.fine_extra}
-        C.save_npz(path, meta, {"coarse": self.coarse, "fine": self.fine, "fine_valid": self.fine_valid})
+                "coarse_pad": self.coarse_pad, "fine": self.fine.meta(), "final": self.final.meta()}
+        C.save_npz(path, meta, {"coarse": self.coarse, "fine": self.fine.channels, "fine_valid": self.fine.valid,
+                                "final": self.final.channels, "final_valid": self.final.valid})
 
     @classmethod
     def load(cls, path: str | Path) -> "PyramidIndex":
         meta, a = C.load_npz(path, cls.method)
+        try:
+            fine = LocalCanvas.from_meta(meta["fine"], a["fine"], a["fine_valid"])
+            final = LocalCanvas.from_meta(meta["final"], a["final"], a["final_valid"])
+        except KeyError as e:
+            raise InputError(f"pyramid index lacks {e}: written by an older version, rebuild it with prepare()",
+                             file=path, key=str(e.args[0])) from e
         return cls.build(C.grid_from_meta(meta["grid"]), meta["channels"], a["coarse"],
                          MapFrame(tuple(meta["coarse_bounds"]), meta["coarse_res"]), int(meta["coarse_pad"]),
-                         a["fine"], a["fine_valid"], MapFrame(tuple(meta["fine_bounds"]), meta["fine_res"]),
-                         int(meta["fine_pad"]), int(meta["fine_extra"]))
+                         fine, final)
 
 
 @register("retriever", "pyramid")
@@ -132,6 +167,19 @@ class PyramidRetriever:
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
         max_pairs: int = 30
+        #: re-rank stage: the best ``final_places`` refined hypotheses that are distinct
+        #: places (``final_separation_m`` apart or ``heading_separation_deg`` turned) are
+        #: searched again at ``final_resolution`` over +-``final_search_m`` and
+        #: +-``final_span_deg`` in ``final_step_deg`` steps, and ranked by that score; 0: off
+        final_places: int = 0
+        final_resolution: float = 1.0
+        final_span_deg: float = 4.0
+        final_step_deg: float = 1.0
+        final_search_m: float = 2.0
+        final_separation_m: float = 8.0
+        final_edge_sigma_m: float = 1.0
+        #: the re-rank is skipped when the fine stage's margin is at least this already
+        final_skip_margin: float = 1.0
         channels: dict[str, float] = field(default_factory=default_channels)
         #: boundary softening at the fine level (sharp: it ranks the final hypotheses)
         edge_sigma_m: float = 1.5
@@ -152,14 +200,19 @@ class PyramidRetriever:
         def __post_init__(self):
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
-            for name in ("coarse_resolution", "fine_resolution", "radius_m", "fine_step_deg"):
+            for name in ("coarse_resolution", "fine_resolution", "final_resolution", "radius_m", "fine_step_deg",
+                         "final_step_deg"):
                 if not getattr(self, name) > 0:
                     raise ValueError(f"{name} must be positive")
-            if self.fine_span_deg < 0 or self.fine_search_m < 0:
-                raise ValueError("fine_span_deg and fine_search_m must be >= 0")
+            for name in ("fine_span_deg", "fine_search_m", "final_span_deg", "final_search_m",
+                         "final_separation_m"):
+                if getattr(self, name) < 0:
+                    raise ValueError(f"{name} must be >= 0")
             for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")
+            if self.final_places < 0:
+                raise ValueError(f"final_places must be >= 0, got {self.final_places}")
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -174,12 +227,17 @@ class PyramidRetriever:
         disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
         # unknown map (outside the raster) is whitened to 0: it neither matches nor mismatches
         white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
-        sf = F.template_size(cfg.fine_resolution, cfg.radius_m)
-        extra = int(math.ceil(cfg.fine_search_m / cfg.fine_resolution)) + 1
-        fine = F.map_canvas(window, grid.window, self.specs, resolution=cfg.fine_resolution,
-                            pad=sf // 2 + extra, edge_sigma_m=cfg.edge_sigma_m)
-        return PyramidIndex.build(grid, [s.name for s in self.specs], white, coarse.frame, coarse.pad,
-                                  fine.channels, fine.valid, fine.frame, fine.pad, extra)
+        fine = self._local_canvas(window, grid, cfg.fine_resolution, cfg.fine_search_m, cfg.edge_sigma_m)
+        final = self._local_canvas(window, grid, cfg.final_resolution, cfg.final_search_m,
+                                   cfg.final_edge_sigma_m)
+        return PyramidIndex.build(grid, [s.name for s in self.specs], white, coarse.frame, coarse.pad, fine, final)
+
+    def _local_canvas(self, window, grid, resolution, search_m, edge_sigma_m) -> LocalCanvas:
+        size = F.template_size(resolution, self.config.radius_m)
+        extra = int(math.ceil(search_m / resolution)) + 1
+        c = F.map_canvas(window, grid.window, self.specs, resolution=resolution, pad=size // 2 + extra,
+                         edge_sigma_m=edge_sigma_m)
+        return LocalCanvas(c.channels, c.valid, c.frame, c.pad, extra)
 
     # -- query ---------------------------------------------------------------------------
     def retrieve(self, query: BEVRaster, index: PyramidIndex) -> Retrieval:
@@ -196,12 +254,13 @@ class PyramidRetriever:
         if not active.any():
             return Retrieval.failed("query has no structure inside its valid area", n)
         weights = np.array([s.weight for s in self.specs])
+        support = self._support(query)
 
         # 1. coarse exhaustive matched filter
         pc = index.positions("coarse")
         yaws = C.yaw_grid(cfg.coarse_rotations)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
-        radii, groups = self._support(query)
+        radii, groups = support
         # a template turned by 90 deg is the template of the heading 90 deg further on
         # (square, centred, disc-supported), so a quarter of the headings suffices
         quarter = cfg.coarse_rotations % 4 == 0
@@ -227,10 +286,26 @@ class PyramidRetriever:
         pairs = pairs[:cfg.max_pairs]
 
         # 3. fine exact masked NCC around each pair
-        fine = self._refine(qf, index, pairs, weights, active, (radii, groups))
-        cells, entries = self._cells(fine, coarse_cells, pairs, index.positions("fine"), sep)
+        pf = index.positions("fine")
+        centres = [pf.index_of(pc.world(i, j)) for _, i, j, _ in pairs]
+        fine = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
+                                  resolution=cfg.fine_resolution, search_m=cfg.fine_search_m,
+                                  span_deg=cfg.fine_span_deg, step_deg=cfg.fine_step_deg)
+        fine = [h for h in fine if h is not None]
+        cells, entries = self._cells(fine, coarse_cells, sep, coarse_scale=True)
         debug = {"coarse_surface": surface, "coarse_cell_scores": coarse_cells,
-                 "coarse_resolution": pc.resolution, "pairs": len(pairs)}
+                 "coarse_resolution": pc.resolution, "pairs": len(pairs),
+                 "pair_poses": [(*pc.world(i, j), yaw) for _, i, j, yaw in pairs],
+                 "fine_hypotheses": list(fine), "final_places": 0}
+
+        # 4. re-rank the best few distinct places at the final resolution
+        if cfg.final_places > 0 and entries:
+            best_cell = max(entries, key=lambda e: e[1])[0]
+            if C.margin_of(cells, best_cell) < cfg.final_skip_margin:
+                cells, entries, finals = self._rerank(query, index, fine, cells, coarse_cells, weights, active,
+                                                      support, sep)
+                debug["final_places"] = len(finals)
+                debug["final_hypotheses"] = finals
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
 
     def _support(self, query: BEVRaster):
@@ -239,36 +314,80 @@ class PyramidRetriever:
             return np.array([cfg.radius_m]), np.zeros(len(self.specs), int)
         return F.support_groups(self.specs, query, radius_m=cfg.radius_m, margin_m=cfg.marking_margin_m)
 
-    def _refine(self, qf: F.QueryPyramid, index: PyramidIndex, pairs, weights, active, support):
-        """Exact masked NCC around each (peak, heading) pair -> list of refined hypotheses."""
+    def _rerank(self, query, index: PyramidIndex, fine, cells, coarse_cells, weights, active, support, sep):
+        """Search the best ``final_places`` distinct refined places again at the final resolution.
+
+        The finalists take their final score; every other refined hypothesis is moved onto
+        the final scale by the median score change of the finalists and kept below the
+        lowest finalist (they ranked lower at the fine level), so cell scores and margin
+        stay comparable.
+        """
         cfg = self.config
-        pf = index.positions("fine")
-        pc = index.positions("coarse")
-        sf = F.template_size(cfg.fine_resolution, cfg.radius_m)
-        t = int(math.ceil(cfg.fine_search_m / cfg.fine_resolution))
-        nrot = int(round(cfg.fine_span_deg / cfg.fine_step_deg))
-        offs = np.radians(np.arange(-nrot, nrot + 1) * cfg.fine_step_deg)
+        finalists = []
+        for h in sorted(fine, key=lambda h: -h[0]):
+            if all(math.hypot(h[2] - g[2], h[3] - g[3]) >= cfg.final_separation_m
+                   or abs(math.remainder(h[4] - g[4], 2 * math.pi)) >= sep for g in finalists):
+                finalists.append(h)
+            if len(finalists) == cfg.final_places:
+                break
+        (qz,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.final_edge_sigma_m,
+                                resolutions=[cfg.final_resolution / cfg.supersample])
+        pz = index.positions("final")
+        centres = [pz.index_of((h[2], h[3])) for h in finalists]
+        again = self._local_search(qz, index.final, pz, centres, [h[4] for h in finalists], weights, active,
+                                   support, resolution=cfg.final_resolution, search_m=cfg.final_search_m,
+                                   span_deg=cfg.final_span_deg, step_deg=cfg.final_step_deg)
+        kept = [(h, a) for h, a in zip(finalists, again) if a is not None]
+        if not kept:
+            return cells, self._cells(fine, coarse_cells, sep, coarse_scale=False, unrefined=cells)[1], []
+        finals = [a for _, a in kept]
+        shift = float(np.median([h[0] - a[0] for h, a in kept]))
+        floor = min(f[0] for f in finals) - 1e-6
+        chosen = {id(h) for h, _ in kept}
+        moved = [min(h[0] - shift, floor) if id(h) not in chosen else None for h in fine]
+        hyps = [(m,) + tuple(h[1:]) for h, m in zip(fine, moved) if m is not None] + finals
+        # cells never refined keep the coarse-to-fine mapping, moved by the same shift
+        cells_f, entries = self._cells(hyps, coarse_cells, sep, coarse_scale=False,
+                                       unrefined=np.where(np.isfinite(cells), cells - shift, -np.inf))
+        return cells_f, entries, finals
+
+    def _local_search(self, q: F.QueryPyramid, canvas: LocalCanvas, pos: C.Positions, centres, yaws, weights,
+                      active, support, *, resolution, search_m, span_deg, step_deg):
+        """Exact masked NCC around each (position, heading) hypothesis.
+
+        ``centres`` are position indices ``(i, j)`` of ``pos`` (the canvas's positions),
+        ``yaws`` one heading per centre. Each is searched over +-``search_m`` and
+        +-``span_deg`` in ``step_deg`` steps, with sub-pixel and sub-step peaks by parabola.
+        Returns one ``(score, cell, x, y, yaw)`` per hypothesis, ``None`` where no offset
+        lies inside the window.
+        """
+        cfg = self.config
+        sf = F.template_size(resolution, cfg.radius_m)
+        t = int(math.ceil(search_m / resolution))
+        nrot = int(round(span_deg / step_deg))
+        offs = np.radians(np.arange(-nrot, nrot + 1) * step_deg)
         span = 2 * t + 1
         size = sf + 2 * t
-        if not pairs:
+        if not centres:
             return []
-        centres, yaws_all, patches, known = [], [], [], []
+        if t + 1 > canvas.extra:
+            raise InputError(f"index was built for a {canvas.extra - 1} px local search, this retriever needs "
+                             f"{t} px; rebuild it with prepare()", key="search_m")
+        patches, known = [], []
         patch_of = {}
-        e = index.fine_extra
-        for _, i, j, yaw in pairs:
-            fi, fj = pf.index_of(pc.world(i, j))
+        e = canvas.extra
+        for fi, fj in centres:
             if (fi, fj) not in patch_of:
                 patch_of[(fi, fj)] = len(patches)
                 r0, c0 = e + fi - t, e + fj - t
-                patches.append(index.fine[:, r0:r0 + size, c0:c0 + size])
-                known.append(index.fine_valid[r0:r0 + size, c0:c0 + size])
-            centres.append((fi, fj))
-            yaws_all.extend(yaw + offs)
+                patches.append(canvas.channels[:, r0:r0 + size, c0:c0 + size])
+                known.append(canvas.valid[r0:r0 + size, c0:c0 + size])
+        yaws_all = [y + o for y in yaws for o in offs]
         patches = np.stack(patches)
         known = np.stack(known)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
-        vals, wts = F.templates(qf, yaws_all, resolution=cfg.fine_resolution, size=sf, radius_m=cfg.radius_m)
-        vals, wts = F.apply_support(vals, wts, *support, resolution=cfg.fine_resolution)
+        vals, wts = F.templates(q, yaws_all, resolution=resolution, size=sf, radius_m=cfg.radius_m)
+        vals, wts = F.apply_support(vals, wts, *support, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
         # few offsets per template: direct sums are cheaper than padded FFT correlations
@@ -277,56 +396,66 @@ class PyramidRetriever:
                 ncc = masked_ncc_local(patches, which[sel], vals[sel], wts[sel], span=span, groups=support[1],
                                        known=kn)
                 score[sel] = combine(ncc, weights, active)
-        score = score.reshape(len(pairs), len(offs), span, span)
+        score = score.reshape(len(centres), len(offs), span, span)
         out = []
-        step = math.radians(cfg.fine_step_deg)
+        step = math.radians(step_deg)
         for p, (fi, fj) in enumerate(centres):
             s = score[p].copy()
             ii = fi - t + np.arange(span)
             jj = fj - t + np.arange(span)
-            outside = (ii[:, None] < 0) | (ii[:, None] >= pf.shape[0]) | (jj[None] < 0) | (jj[None] >= pf.shape[1])
+            outside = (ii[:, None] < 0) | (ii[:, None] >= pos.shape[0]) | (jj[None] < 0) | (jj[None] >= pos.shape[1])
             s[:, outside] = -np.inf
             k, a, b = np.unravel_index(int(np.argmax(s)), s.shape)
             best = float(s[k, a, b])
             if not np.isfinite(best):
+                out.append(None)
                 continue
             da = C.parabola(s[k, a - 1, b], best, s[k, a + 1, b]) if 0 < a < span - 1 else 0.0
             db = C.parabola(s[k, a, b - 1], best, s[k, a, b + 1]) if 0 < b < span - 1 else 0.0
             dk = C.parabola(s[k - 1, a, b], best, s[k + 1, a, b]) if 0 < k < len(offs) - 1 else 0.0
             gi, gj = int(ii[a]), int(jj[b])
-            x, y = pf.world(gi + da, gj + db)
-            yaw = pairs[p][3] + offs[k] + dk * step
-            out.append((best, C.cell_of_point(index.grid, (x, y)), float(x), float(y), float(yaw)))
+            x, y = pos.world(gi + da, gj + db)
+            yaw = yaws[p] + offs[k] + dk * step
+            out.append((best, C.cell_of_point(pos.grid, (x, y)), float(x), float(y), float(yaw)))
         return out
 
-    def _cells(self, fine, coarse_cells, pairs, pf: C.Positions, sep: float):
-        """Per-cell best refined hypothesis (with its headings) and the 10x10 cell scores."""
+    def _cells(self, hyps, coarse_cells, sep: float, *, coarse_scale: bool, unrefined=None):
+        """Per-cell best refined hypothesis (with its headings) and the 10x10 cell scores.
+
+        Cells without a refined hypothesis get their coarse score mapped onto the refined
+        scale (``coarse_scale``: a least-squares line through the refined cells) or the
+        given ``unrefined`` scores, kept below the lowest refined score either way.
+        """
         by_cell: dict[tuple[int, int], list] = {}
-        for hyp in fine:
+        for hyp in hyps:
             by_cell.setdefault(hyp[1], []).append(hyp)
         entries = []
         cells = np.array(coarse_cells, float)
         refined = np.zeros(cells.shape, bool)
-        for cell, hyps in by_cell.items():
-            hyps.sort(key=lambda h: -h[0])
-            best = hyps[0]
+        for cell, hs in by_cell.items():
+            hs.sort(key=lambda h: -h[0])
+            best = hs[0]
             heads: list[tuple[float, float]] = []
-            for h in hyps:
+            for h in hs:
                 if all(abs(math.remainder(h[4] - y, 2 * math.pi)) >= sep for y, _ in heads):
                     heads.append((h[4], h[0]))
             entries.append((cell, best[0], best[2], best[3], best[4], heads))
             refined[cell] = True
         if entries:
             fine_s = np.array([e[1] for e in entries])
-            coarse_s = np.array([coarse_cells[e[0]] for e in entries])
-            finite = np.isfinite(coarse_s)
-            if finite.sum() >= 2 and np.ptp(coarse_s[finite]) > 1e-9:
-                slope, icpt = np.polyfit(coarse_s[finite], fine_s[finite], 1)
-                slope = max(slope, 0.0)
+            if coarse_scale:
+                coarse_s = np.array([coarse_cells[e[0]] for e in entries])
+                finite = np.isfinite(coarse_s)
+                if finite.sum() >= 2 and np.ptp(coarse_s[finite]) > 1e-9:
+                    slope, icpt = np.polyfit(coarse_s[finite], fine_s[finite], 1)
+                    slope = max(slope, 0.0)
+                else:
+                    slope, icpt = 0.0, float(fine_s.min())
+                mapped = np.where(np.isfinite(cells), slope * cells + icpt, -np.inf)
             else:
-                slope, icpt = 0.0, float(fine_s.min())
-            mapped = np.minimum(slope * cells + icpt, fine_s.min() - 1e-6)
-            cells = np.where(refined, -np.inf, np.where(np.isfinite(cells), mapped, -np.inf))
+                mapped = unrefined
+            mapped = np.minimum(mapped, fine_s.min() - 1e-6)
+            cells = np.where(refined, -np.inf, mapped)
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
