@@ -182,9 +182,64 @@ def _geometry(camera: Camera, frame: EgoFrame, config: IPMConfig):
     return uv, depth, dist, ok, pts
 
 
+@dataclass(frozen=True, eq=False)
+class _ViewGeometry:
+    """What :func:`warp_camera` needs that depends only on calibration, canvas and config."""
+
+    mx: np.ndarray  # (H, W) float32 image column of each canvas pixel, -10 where not ok
+    my: np.ndarray  # (H, W) float32 image row
+    ok: np.ndarray  # (H, W) bool, visible ground before any extra mask
+    weight: np.ndarray  # (H, W) float32 blending weight where ok, 0 elsewhere
+    dist: np.ndarray  # (H, W) float32 ground distance from the camera
+
+
+# A rig is usually fixed for a whole dataset (nuScenes: per vehicle; the simulator: always),
+# so the per-pixel projection of a camera is computed once and reused for every sample.
+_GEOMETRY_CACHE: "dict[tuple, _ViewGeometry]" = {}
+_GEOMETRY_CACHE_SIZE = 12
+
+
+def _geometry_key(camera: Camera, frame: EgoFrame, config: IPMConfig) -> tuple:
+    return (camera.K.tobytes(), camera.T_ego_cam.tobytes(), camera.size, frame.shape, frame.resolution,
+            config.ground_z_m, config.border_px, config.min_depth_m, config.max_range_m,
+            config.min_depression_deg, config.feather_px, config.axis_weight_power,
+            config.range_weight_power)
+
+
+def _view_geometry(camera: Camera, frame: EgoFrame, config: IPMConfig) -> _ViewGeometry:
+    """Cached :class:`_ViewGeometry` of one camera on one canvas."""
+    key = _geometry_key(camera, frame, config)
+    hit = _GEOMETRY_CACHE.get(key)
+    if hit is not None:
+        return hit
+    uv, depth, dist, ok, pts = _geometry(camera, frame, config)
+    # weight: prefer close ground seen near the optical axis, fade out at the image border
+    ray = pts - camera.position
+    cos_axis = np.clip((ray @ camera.axis) / np.maximum(np.linalg.norm(ray, axis=-1), 1e-9), 0, 1)
+    wimg, himg = camera.size
+    border = np.minimum.reduce([uv[..., 0] + 0.5, wimg - 0.5 - uv[..., 0], uv[..., 1] + 0.5,
+                                himg - 0.5 - uv[..., 1]])
+    feather = np.clip(border / max(config.feather_px, 1e-6), 0.0, 1.0)
+    weight = (cos_axis ** config.axis_weight_power / np.maximum(dist, 1.0) ** config.range_weight_power
+              * np.maximum(feather, 1e-3))
+    geo = _ViewGeometry(mx=np.where(ok, uv[..., 0], -10).astype(np.float32),
+                        my=np.where(ok, uv[..., 1], -10).astype(np.float32), ok=ok,
+                        weight=np.where(ok, weight, 0.0).astype(np.float32), dist=dist.astype(np.float32))
+    for a in (geo.mx, geo.my, geo.ok, geo.weight, geo.dist):
+        a.setflags(write=False)
+    if len(_GEOMETRY_CACHE) >= _GEOMETRY_CACHE_SIZE:
+        _GEOMETRY_CACHE.pop(next(iter(_GEOMETRY_CACHE)))
+    _GEOMETRY_CACHE[key] = geo
+    return geo
+
+
 def warp_camera(image: np.ndarray, camera: Camera, frame: EgoFrame, *,
                 config: IPMConfig = IPMConfig(), mask: np.ndarray | None = None) -> CameraView:
     """Warp one image onto the ground of an ego canvas.
+
+    The per-pixel projection depends only on the calibration, the canvas and the
+    config and is cached (a rig is fixed over a dataset); only the sampling of the
+    image and the masks are per call.
 
     Parameters
     ----------
@@ -209,28 +264,20 @@ def warp_camera(image: np.ndarray, camera: Camera, frame: EgoFrame, *,
         raise ValueError(f"camera {camera.name}: image is {img.shape[1]}x{img.shape[0]} but the "
                          f"calibration says {camera.size[0]}x{camera.size[1]}")
     src = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)
-    uv, depth, dist, ok, pts = _geometry(camera, frame, config)
+    geo = _view_geometry(camera, frame, config)
+    ok = geo.ok.copy()
     if mask is not None:
         ok &= ~mask
-    mx = np.where(ok, uv[..., 0], -10).astype(np.float32)
-    my = np.where(ok, uv[..., 1], -10).astype(np.float32)
+    mx = np.where(ok, geo.mx, np.float32(-10))
+    my = np.where(ok, geo.my, np.float32(-10))
     rgb = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     if config.min_luminance > 0:
         lum = cv2.GaussianBlur(np.ascontiguousarray(src.mean(axis=-1)), (0, 0), 3.0)
         ok &= cv2.remap(lum, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=0) >= config.min_luminance
     rgb[~ok] = 0.0
-    # weight: prefer close ground seen near the optical axis, fade out at the image border
-    ray = pts - camera.position
-    cos_axis = np.clip((ray @ camera.axis) / np.maximum(np.linalg.norm(ray, axis=-1), 1e-9), 0, 1)
-    wimg, himg = camera.size
-    border = np.minimum.reduce([uv[..., 0] + 0.5, wimg - 0.5 - uv[..., 0], uv[..., 1] + 0.5,
-                                himg - 0.5 - uv[..., 1]])
-    feather = np.clip(border / max(config.feather_px, 1e-6), 0.0, 1.0)
-    weight = (cos_axis ** config.axis_weight_power / np.maximum(dist, 1.0) ** config.range_weight_power
-              * np.maximum(feather, 1e-3))
-    weight = np.where(ok, weight, 0.0).astype(np.float32)
-    return CameraView(camera, rgb, ok, weight, dist.astype(np.float32))
+    weight = np.where(ok, geo.weight, np.float32(0))
+    return CameraView(camera, rgb, ok, weight, geo.dist)
 
 
 def shadow_mask(camera: Camera, frame: EgoFrame, heights: np.ndarray, *,

@@ -160,9 +160,14 @@ def _appearance(town, config: SimCameraConfig):
     tex = cv2.GaussianBlur(tex, (0, 0), 0.8)
     tex /= tex.std() + 1e-6
     veh = rng.uniform(0.15, 0.9, (H // 8 + 1, W // 8 + 1, 3)).astype(np.float32)
-    app = {"albedo": albedo, "tex": tex, "veh": veh, "res": res,
+    app = {"albedo": albedo, "tex": tex, "veh": veh,
            "ground": np.asarray(town.ground_height, np.float32),
            "obst": np.asarray(town.obstacle_height, np.float32)}
+    # absolute obstacle tops for the camera's ray march (-inf = no obstacle)
+    app["top_abs"] = np.where(app["obst"] > 0, app["ground"] + app["obst"], -np.inf).reshape(-1)
+    # metres from each pixel centre to the nearest obstacle pixel centre (lets the march skip)
+    free = cv2.distanceTransform((app["obst"] <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    app["free_m"] = (free.astype(np.float64) * res).reshape(-1)
     _CACHE["town"] = (key, app)
     return app
 
@@ -182,13 +187,62 @@ def _remap_points(img: np.ndarray, mx: np.ndarray, my: np.ndarray, *, interpolat
     return out.reshape(rows * cols, *img.shape[2:])[:n]
 
 
-def _sample(img: np.ndarray, frame, xy: np.ndarray, *, linear: bool = True, fill: float = 0.0) -> np.ndarray:
-    """Bilinear/nearest lookup of a town canvas (H, W[, C]) at world points (N, 2)."""
-    import cv2
+def _ray_table(camera: Camera):
+    """Pose-independent rays of every pixel of ``camera`` in the ego frame (cached).
 
-    uv = frame.to_pixel(xy) - 0.5  # continuous -> OpenCV pixel-centre coordinates
-    return _remap_points(img, uv[:, 0], uv[:, 1], interpolation=cv2.INTER_LINEAR if linear else cv2.INTER_NEAREST,
-                         border=cv2.BORDER_CONSTANT, fill=fill)
+    Returns (d_ego (n, 3) unit, slope (n,) height change per horizontal metre,
+    ux, uy (n,) unit horizontal direction), n = width * height, row-major.
+    """
+    key = (camera.K.tobytes(), camera.T_ego_cam.tobytes(), camera.size)
+    hit = _RAYS.get(key)
+    if hit is not None:
+        return hit
+    w, h = camera.size
+    vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    rays_cam = np.stack([uu, vv, np.ones_like(uu)], -1).reshape(-1, 3) @ np.linalg.inv(camera.K).T
+    d_ego = rays_cam @ camera.T_ego_cam[:3, :3].T
+    d_ego /= np.linalg.norm(d_ego, axis=1, keepdims=True)
+    dh = np.maximum(np.hypot(d_ego[:, 0], d_ego[:, 1]), 1e-9)
+    table = (d_ego, d_ego[:, 2] / dh, d_ego[:, 0] / dh, d_ego[:, 1] / dh)
+    if len(_RAYS) >= 12:
+        _RAYS.pop(next(iter(_RAYS)))
+    _RAYS[key] = table
+    return table
+
+
+_RAYS: dict = {}
+
+
+class _TownLookup:
+    """Fast point lookups in the town canvases (the camera simulator's inner loop).
+
+    Continuous pixel coordinates are computed directly from the frame's bounds (the
+    same as ``MapFrame.to_pixel``) in float32, without building (N, 2) arrays.
+    """
+
+    def __init__(self, frame, app):
+        self.x0, self.y1 = float(frame.bounds[0]), float(frame.bounds[3])
+        self.inv_res = 1.0 / float(frame.resolution)
+        self.H, self.W = frame.shape
+        self.app = app
+
+    def uv(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """OpenCV pixel-centre coordinates (continuous pixel - 0.5) of world points."""
+        return (((x - self.x0) * self.inv_res - 0.5).astype(np.float32),
+                ((self.y1 - y) * self.inv_res - 0.5).astype(np.float32))
+
+    def linear(self, img: np.ndarray, x: np.ndarray, y: np.ndarray, fill: float = 0.0) -> np.ndarray:
+        import cv2
+
+        u, v = self.uv(x, y)
+        return _remap_points(img, u, v, interpolation=cv2.INTER_LINEAR, border=cv2.BORDER_CONSTANT, fill=fill)
+
+    def flat_index(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flat index, inside) of the pixel holding each world point (nearest lookup)."""
+        c = np.floor((x - self.x0) * self.inv_res).astype(np.int64)
+        r = np.floor((self.y1 - y) * self.inv_res).astype(np.int64)
+        inside = (r >= 0) & (r < self.H) & (c >= 0) & (c < self.W)
+        return np.where(inside, r * self.W + c, 0), inside
 
 
 def render_camera(town, pose: Pose2D, camera: Camera, *, night: bool = False, rain: bool = False,
@@ -205,66 +259,69 @@ def render_camera(town, pose: Pose2D, camera: Camera, *, night: bool = False, ra
     rng = rng if rng is not None else np.random.default_rng(0)
     app = _appearance(town, config)
     frame = town.frame
+    look = _TownLookup(frame, app)
     w, h = camera.size
-    g0 = float(_sample(app["ground"], frame, np.array([[pose.x, pose.y]]))[0])
-    vv, uu = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
-    rays_cam = np.stack([uu, vv, np.ones_like(uu)], -1).reshape(-1, 3) @ np.linalg.inv(camera.K).T
-    d_ego = rays_cam @ camera.T_ego_cam[:3, :3].T
-    d_ego /= np.linalg.norm(d_ego, axis=1, keepdims=True)
+    g0 = float(look.linear(app["ground"], np.array([pose.x]), np.array([pose.y]))[0])
+    d_ego, slope, ux_e, uy_e = _ray_table(camera)
     c, s = math.cos(pose.yaw), math.sin(pose.yaw)
-    dw = np.column_stack([c * d_ego[:, 0] - s * d_ego[:, 1], s * d_ego[:, 0] + c * d_ego[:, 1], d_ego[:, 2]])
+    dwz = d_ego[:, 2]
+    ux, uy = c * ux_e - s * uy_e, s * ux_e + c * uy_e
     o = camera.position
     ow = np.array([pose.x + c * o[0] - s * o[1], pose.y + s * o[0] + c * o[1], o[2]])
-    n = len(dw)
-    dh = np.hypot(dw[:, 0], dw[:, 1])
-    slope = dw[:, 2] / np.maximum(dh, 1e-9)  # height change per horizontal metre
-    ux, uy = dw[:, 0] / np.maximum(dh, 1e-9), dw[:, 1] / np.maximum(dh, 1e-9)
+    n = len(d_ego)
     # ground hit: plane through the local ground, refined twice on the heightfield
     down = slope < -1e-4
     dist = np.full(n, np.inf)
     dist[down] = o[2] / -slope[down]
     for _ in range(2):
-        ok = down & (dist < config.max_range_m)
-        if not np.any(ok):
+        ok = np.flatnonzero(down & (dist < config.max_range_m))
+        if len(ok) == 0:
             break
-        hx = ow[0] + ux[ok] * dist[ok]
-        hy = ow[1] + uy[ok] * dist[ok]
-        gz = _sample(app["ground"], frame, np.column_stack([hx, hy]), fill=g0) - g0
+        gz = look.linear(app["ground"], ow[0] + ux[ok] * dist[ok], ow[1] + uy[ok] * dist[ok], fill=g0) - g0
         dist[ok] = np.maximum((o[2] - gz) / -slope[ok], 0.1)
     ground_hit = down & (dist < config.max_range_m)
-    # obstacles: march along the ray until it passes under an obstacle top
+    # obstacles: march along the ray in steps of march_step_m until it passes under an
+    # obstacle top (stored as absolute heights, ground + obstacle, -inf where there is none).
+    # Steps that cannot be near an obstacle are skipped: ``free_m`` is each town pixel's
+    # distance to the nearest obstacle pixel, so from a sample at free distance D the next
+    # floor((D - diag) / step) samples land on obstacle-free pixels (diag covers both
+    # samples' offsets from their pixel centres). The samples visited are those of the
+    # plain fixed-step march, so the image is the same, only faster.
+    top_abs = app["top_abs"]
+    obst_flat = app["obst"].reshape(-1)
+    free_m = app["free_m"]
+    step = config.march_step_m
+    n_steps = len(np.arange(step, config.obstacle_range_m, step))
+    diag = 1.001 * math.sqrt(2.0) * frame.resolution
     obst_dist = np.full(n, np.inf)
     obst_top = np.zeros(n)
     todo = np.flatnonzero(slope < 0.3)
-    steps = np.arange(config.march_step_m, config.obstacle_range_m, config.march_step_m)
-    for sdist in steps:
+    k = np.ones(len(todo), np.int64)  # sample number along each ray: distance k * step
+    while len(todo):
+        sdist = k * step
+        live = (k <= n_steps) & (sdist < dist[todo])
+        todo, k, sdist = todo[live], k[live], sdist[live]
         if len(todo) == 0:
             break
-        todo = todo[(sdist < dist[todo]) & ~np.isfinite(obst_dist[todo])]
-        if len(todo) == 0:
-            break
-        px = ow[0] + ux[todo] * sdist
-        py = ow[1] + uy[todo] * sdist
-        xy = np.column_stack([px, py])
-        top = _sample(app["obst"], frame, xy, linear=False)
-        cand = top > 0
-        if not np.any(cand):
-            continue
-        gz = _sample(app["ground"], frame, xy[cand], linear=False, fill=g0) - g0
-        ray_z = o[2] + slope[todo[cand]] * sdist
-        hit = ray_z <= gz + top[cand]
-        idx = todo[cand][hit]
-        obst_dist[idx] = sdist
-        obst_top[idx] = top[cand][hit]
+        idx, inside = look.flat_index(ow[0] + ux[todo] * sdist, ow[1] + uy[todo] * sdist)
+        top = np.where(inside, top_abs[idx], -np.inf)
+        hit = o[2] + slope[todo] * sdist + g0 <= top
+        if np.any(hit):
+            obst_dist[todo[hit]] = sdist[hit]
+            obst_top[todo[hit]] = obst_flat[idx[hit]]
+        # a ray that left the town meets nothing more
+        skip = np.where(inside, np.floor((free_m[idx] - diag) / step), n_steps + 1)
+        keep = ~hit
+        todo, k = todo[keep], k[keep] + np.maximum(skip[keep], 1).astype(np.int64)
     is_obst = np.isfinite(obst_dist)
     rgb = np.empty((n, 3), np.float32)
     # sky / far haze: brighter towards the zenith
-    rgb[:] = np.clip(0.75 + 0.2 * dw[:, 2:3], 0, 1) * np.array([0.80, 0.87, 1.0], np.float32)
+    rgb[:] = np.clip(0.75 + 0.2 * dwz[:, None], 0, 1) * np.array([0.80, 0.87, 1.0], np.float32)
     g = ground_hit & ~is_obst
     if np.any(g):
         hx = ow[0] + ux[g] * dist[g]
         hy = ow[1] + uy[g] * dist[g]
-        col = _sample(app["albedo"], frame, np.column_stack([hx, hy]))
+        col = look.linear(app["albedo"], hx, hy)
         t = app["tex"]
         noise = _remap_points(t, (hx / config.texture_m) % t.shape[1], (hy / config.texture_m) % t.shape[0],
                               interpolation=cv2.INTER_LINEAR, border=cv2.BORDER_WRAP)
@@ -276,14 +333,13 @@ def render_camera(town, pose: Pose2D, camera: Camera, *, night: bool = False, ra
         hx = ow[0] + ux[is_obst] * obst_dist[is_obst]
         hy = ow[1] + uy[is_obst] * obst_dist[is_obst]
         tall = obst_top[is_obst] > 3.0
-        res = app["res"]
         rc = frame.rowcol(np.column_stack([hx, hy])) // 8
         veh = app["veh"]
         rc[:, 0] = rc[:, 0].clip(0, veh.shape[0] - 1)
         rc[:, 1] = rc[:, 1].clip(0, veh.shape[1] - 1)
         col = np.where(tall[:, None], np.array([0.72, 0.66, 0.58], np.float32), veh[rc[:, 0], rc[:, 1]])
         shade = 0.75 + 0.25 * np.abs(np.sin(np.arctan2(uy[is_obst], ux[is_obst]) * 2.0))
-        rgb[is_obst] = col * shade[:, None] * (1 - 0.004 * res * 0)
+        rgb[is_obst] = col * shade[:, None]
     img = rgb.reshape(h, w, 3)
     if night:
         light = np.full((h, w), config.night_ambient, np.float32)
