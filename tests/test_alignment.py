@@ -243,3 +243,18 @@ def test_map_coarser_than_the_finest_search_level(town, name):
     assert res.ok, res.reason
     assert res.pose.distance(pose) < 1.0
     assert math.degrees(res.pose.yaw_error(pose)) < 1.0
+
+
+def test_shared_variance_ncc_matches_masked_ncc_for_one_mask():
+    """With every template under the same mask, the shared-variance NCC is the exact one."""
+    from bevclassic.alignment._ncc import MapSpectrum, map_variance, masked_ncc, masked_ncc_shared_var
+
+    rng = np.random.default_rng(2)
+    m = rng.random((3, 24, 21)).astype(np.float32)
+    t = rng.random((3, 3, 8, 7)).astype(np.float32)
+    mask = (rng.random((8, 7)) > 0.4).astype(np.float32)
+    masks = np.repeat(mask[None], 3, axis=0)
+    spec = MapSpectrum(m, (8, 7))
+    exact = masked_ncc(spec, t, masks)
+    shared = masked_ncc_shared_var(spec, t, masks, map_variance(spec, mask))
+    np.testing.assert_allclose(shared, exact, atol=1e-4)

@@ -16,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft as sfft
 
-__all__ = ["MapSpectrum", "masked_ncc", "masked_ncc_local", "parabolic_offset", "subpixel_peak"]
+__all__ = ["MapSpectrum", "masked_ncc", "masked_ncc_local", "masked_ncc_shared_var", "map_variance",
+           "parabolic_offset", "subpixel_peak"]
 
 # below this map variance a placement sees a (nearly) constant map: no evidence
 _MIN_VAR_FRACTION = 1e-3
@@ -114,16 +115,9 @@ def subpixel_peak(surface: np.ndarray, row: int, col: int) -> tuple[float, float
     return row + dr, col + dc
 
 
-def masked_ncc_local(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray,
-                     centre: tuple[int, int]) -> np.ndarray:
-    """Like :func:`masked_ncc`, with the map's variance taken at one placement only.
-
-    For a small search window around ``centre`` (row, col of the output) the map
-    variance under the mask changes little, while the numerator carries the peak;
-    this needs one FFT per class and one inverse FFT instead of ``2 C + 3``.
-    """
-    k = templates.shape[0]
-    c = templates.shape[1]
+def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray):
+    """(num (K, oh, ow), query energy (K,), mask sizes (K,)) of the masked NCC."""
+    k, c = templates.shape[:2]
     oh, ow = spec.out_shape
     th, tw = spec.template_shape
     n = masks.reshape(k, -1).sum(axis=1)
@@ -136,14 +130,67 @@ def masked_ncc_local(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray
     fq = sfft.rfft2(padded, workers=1)
     num = sfft.irfft2((np.conj(fq) * spec.f_layers[None]).sum(axis=1), s=spec.fft_shape,
                       workers=1)[:, :oh, :ow]
+    return num, q_energy, n
+
+
+def _finish(num, q_energy, n, var) -> np.ndarray:
+    """NCC from its numerator and the map variance (broadcast to num's shape)."""
+    n_safe = np.maximum(n, 1.0)
+    shape = (-1,) + (1,) * (num.ndim - 1)
+    floor = _MIN_VAR_FRACTION * n_safe.reshape(shape)
+    den = np.sqrt(np.maximum(q_energy, 1e-12)).reshape(shape) * np.sqrt(np.maximum(var, floor))
+    out = np.where(var > floor, num / den, 0.0)
+    out[n < 1] = 0.0
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+
+def map_variance(spec: MapSpectrum, mask: np.ndarray) -> np.ndarray:
+    """The map's multi-class variance under ``mask`` (h, w) at every placement, (oh, ow).
+
+    Summed over the mask's pixels and classes, as the denominator of :func:`masked_ncc`.
+    """
+    oh, ow = spec.out_shape
+    th, tw = spec.template_shape
+    padded = np.zeros(spec.fft_shape, np.float32)
+    padded[:th, :tw] = mask
+    fm = np.conj(sfft.rfft2(padded, workers=1))
+    c = spec.f_layers.shape[0]
+    spectra = np.empty((c + 1,) + fm.shape, fm.dtype)
+    spectra[:c] = fm[None] * spec.f_layers
+    spectra[c] = fm * spec.f_sq
+    sums = sfft.irfft2(spectra, s=spec.fft_shape, workers=1)[:, :oh, :ow]
+    n = max(float(mask.sum()), 1.0)
+    return sums[c] - (sums[:c] * sums[:c]).sum(axis=0) / n
+
+
+def masked_ncc_shared_var(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray,
+                          var: np.ndarray) -> np.ndarray:
+    """Like :func:`masked_ncc`, with one map-variance surface ``var`` (oh, ow) for all K.
+
+    For templates that differ by a fraction of a degree the masks, and so the map
+    variance under them, are nearly the same at every placement; the variance is
+    then computed once (:func:`map_variance`) and each template needs one FFT per
+    class and one inverse FFT instead of ``2 C + 3``.
+    """
+    num, q_energy, n = _numerator(spec, templates, masks)
+    return _finish(num, q_energy, n, var[None])
+
+
+def masked_ncc_local(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray,
+                     centre: tuple[int, int]) -> np.ndarray:
+    """Like :func:`masked_ncc`, with the map's variance taken at one placement only.
+
+    For a small search window around ``centre`` (row, col of the output) the map
+    variance under the mask changes little, while the numerator carries the peak;
+    this needs one FFT per class and one inverse FFT instead of ``2 C + 3``.
+    """
+    num, q_energy, n = _numerator(spec, templates, masks)
+    oh, ow = spec.out_shape
+    th, tw = spec.template_shape
     r0 = int(np.clip(centre[0], 0, oh - 1))
     c0 = int(np.clip(centre[1], 0, ow - 1))
     patch = spec.layers[:, r0:r0 + th, c0:c0 + tw]  # (C, th, tw)
     s1 = np.einsum("chw,khw->kc", patch, masks)
     s2 = np.einsum("chw,khw->k", patch * patch, masks)
-    var = s2 - (s1 * s1).sum(axis=1) / n_safe
-    floor = _MIN_VAR_FRACTION * n_safe
-    den = np.sqrt(np.maximum(q_energy, 1e-12)) * np.sqrt(np.maximum(var, floor))
-    out = np.where((var > floor)[:, None, None], num / den[:, None, None], 0.0)
-    out[n < 1] = 0.0
-    return np.clip(out, -1.0, 1.0).astype(np.float32)
+    var = s2 - (s1 * s1).sum(axis=1) / np.maximum(n, 1.0)
+    return _finish(num, q_energy, n, var[:, None, None])

@@ -18,7 +18,12 @@ parabolic fits.
   only the finest level rejects). Without seeds all headings are swept.
 * Unknown query pixels do not count (masked NCC, :mod:`._ncc`); the multi-class
   score is the joint NCC of the stacked (optionally weighted) classes.
-* Cost: about 100-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
+* Finer levels search +-8 m (1 m/px) and +-3 m (0.5 m/px) around each hypothesis with
+  the map variance of the NCC computed at every placement: narrower windows, or the
+  variance taken at the window centre only, lost queries whose level-0 peak had slid a
+  few metres along a road (tuning seeds 5000/5200: seeded R@1m noisy 95 -> 98 / 92 -> 96,
+  hard 52 -> 64 / 61 -> 68).
+* Cost: about 70-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
 
 Confidence
 ----------
@@ -43,7 +48,8 @@ from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
-from ._ncc import MapSpectrum, masked_ncc, masked_ncc_local, parabolic_offset, subpixel_peak
+from ._ncc import (MapSpectrum, map_variance, masked_ncc, masked_ncc_local, masked_ncc_shared_var,
+                   parabolic_offset, subpixel_peak)
 from ._search import (SearchRegion, common_classes, map_canvas, query_at, query_to_window_transform,
                       rotate_query, rotated_canvas_frame, search_region, seed_headings,
                       valid_radius_m)
@@ -110,12 +116,18 @@ def _templates(level: _Level, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int,
-              centre: tuple[int, int] | None = None) -> np.ndarray:
-    """NCC surfaces for each heading; with ``centre`` the map variance is taken there."""
+              centre: tuple[int, int] | None = None, var: np.ndarray | None = None) -> np.ndarray:
+    """NCC surfaces for each heading; with ``centre`` the map variance is taken there,
+    with ``var`` (a :func:`map_variance` surface) that one is used for every heading."""
     out = []
     for s in range(0, len(yaws), batch):
         t, m = _templates(level, yaws[s:s + batch])
-        out.append(masked_ncc(spec, t, m) if centre is None else masked_ncc_local(spec, t, m, centre))
+        if var is not None:
+            out.append(masked_ncc_shared_var(spec, t, m, var))
+        elif centre is not None:
+            out.append(masked_ncc_local(spec, t, m, centre))
+        else:
+            out.append(masked_ncc(spec, t, m))
     return np.concatenate(out)
 
 
@@ -170,6 +182,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     steps = [float(s) for s in cfg.heading_steps_deg]
 
     # -- level 0: all positions of the block, seeded or full heading sweep -----------------
+    t_level = time.process_time()
     lv0 = levels[0]
     if seeds:
         offs = np.arange(-cfg.seed_span_deg, cfg.seed_span_deg + 1e-9, steps[0])
@@ -207,6 +220,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
                     states.append((float(yaws[k]), xy0[r, c], float(vol[k, r, c]),
                                    float(vol[k, r, c]), True))
     debug["level0_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
+    debug["level_process_s"] = [time.process_time() - t_level]
 
     # -- finer levels: local search around each hypothesis ----------------------------------
     # every hypothesis goes through the intermediate levels; the best few (and the seed's)
@@ -216,12 +230,14 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
             ranked = sorted(states, key=lambda st: -st[2])
             states = ranked[: cfg.final_hypotheses] + [st for st in ranked[cfg.final_hypotheses:]
                                                        if st[4]]
-        local_var = (cfg.refine_variance == "centre"
-                     or (cfg.refine_variance == "last" and li == len(levels) - 1))
+        local_var = ("centre" if (cfg.refine_variance == "centre"
+                                  or (cfg.refine_variance == "last" and li == len(levels) - 1))
+                     else "shared" if cfg.refine_variance == "shared" else "exact")
         states = [(*_refine(window, classes, weights, levels[li], region, yaw_deg, xy, steps[li],
                             steps[li - 1], cfg.refine_radius_m[li - 1], cfg, local_var), s0, sd)
                   for yaw_deg, xy, _score, s0, sd in states]
         debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
+        debug["level_process_s"].append(time.process_time() - t_level - sum(debug["level_process_s"]))
     yaw_deg, xy, score, s0, _ = max(states, key=lambda st: st[2])
     peak = Peak(Pose2D(float(xy[0]), float(xy[1]), wrap_angle(math.radians(yaw_deg))), score)
     # second peak: the best level-0 score outside the chosen answer's neighbourhood
@@ -234,7 +250,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
 
 
 def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_deg: float, xy,
-            step: float, prev_step: float, radius: float, cfg, local_var: bool):
+            step: float, prev_step: float, radius: float, cfg, variance: str):
     """Local search at one level; returns (yaw_deg, xy, score) of the interpolated peak."""
     # the previous level's interpolated heading is good to about half its step
     n = max(1, int(math.ceil(0.5 * prev_step / step - 1e-9)))
@@ -242,15 +258,18 @@ def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_d
     spec, frame = _search_canvas(window, classes, weights, level, center_b)
     cache: dict[float, np.ndarray] = {}
     center = yaw_deg
+    centre = var = None
+    if variance == "centre":
+        oh, ow = spec.out_shape
+        centre = (oh // 2, ow // 2)
+    elif variance == "shared":
+        # the headings swept here differ by a fraction of a degree: one variance surface
+        var = map_variance(spec, _templates(level, np.radians([yaw_deg]))[1][0])
     for _attempt in range(2):
         yaws = np.round(center + step * np.arange(-n, n + 1), 6)
         todo = np.array([y for y in yaws if y not in cache])
         if len(todo):
-            centre = None
-            if local_var:
-                oh, ow = spec.out_shape
-                centre = (oh // 2, ow // 2)
-            for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch, centre)):
+            for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch, centre, var)):
                 cache[float(y)] = s
         vol = np.stack([cache[float(y)] for y in yaws])
         oh, ow = vol.shape[1:]
@@ -288,11 +307,14 @@ class CorrelationAligner:
         #: the last level whatever its rank (0 = no special treatment)
         seed_radius_m: float = 5.0
         #: +- position window of each finer level around the previous estimate, metres
-        refine_radius_m: tuple[float, ...] = (4.0, 1.5)
-        #: map variance of the finer levels' NCC: at every placement ("exact"), or at the
-        #: centre of their small search window only ("centre": all finer levels, "last": the
-        #: last level only; faster, see the benchmark for the accuracy)
-        refine_variance: Literal["exact", "centre", "last"] = "last"
+        #: (4 / 1.5 m lost along-road slides of 2-6 m whose true basin was a few metres away)
+        refine_radius_m: tuple[float, ...] = (8.0, 3.0)
+        #: map variance of the finer levels' NCC: at every placement ("exact"); at every
+        #: placement but under the mask of the sweep's central heading only ("shared": the
+        #: swept headings differ by < 2 deg, half the FFTs of "exact"); or at the centre of the
+        #: search window only ("centre": all finer levels, "last": the last level only; biased
+        #: once the window is a few metres wide)
+        refine_variance: Literal["exact", "shared", "centre", "last"] = "shared"
         #: Gaussian blur (sigma, metres) of query and map at each level; empty = none
         blur_m: tuple[float, ...] = ()
         #: distinct level-0 peaks refined at the finer levels
