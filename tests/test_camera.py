@@ -201,3 +201,20 @@ def test_camera_segmenter_errors(tmp_path):
     bad["cameras"][0].pop("K")
     with pytest.raises(InputError, match=r"sensors.cameras\[0\].K"):
         seg.segment(SensorInput(sensors=bad, context={}, root=tmp_path))
+
+
+def test_occupancy_ignores_single_floating_returns():
+    from bevclassic.camera.occupancy import ground_occupancy
+
+    at = lambda occ, x, y: occ[tuple(FRAME.rowcol(np.array([[x, y]]))[0])]  # noqa: E731
+    ground = np.array([[x, y, 0.0] for x in (6.1, 10.1, 20.1) for y in (0.1, 3.1)])
+    drop = np.array([[6.1, 0.1, 0.9]])                     # one raindrop echo over the road
+    car = np.array([[10.1, 3.1, 0.6], [10.2, 3.2, 1.4]])  # two returns from a car's side
+    occ = ground_occupancy(np.vstack([ground, drop, car]), FRAME)
+    assert not at(occ.occupied, 6.1, 0.1) and at(occ.ground, 6.1, 0.1)  # still flat road below it
+    assert at(occ.occupied, 10.1, 3.1)
+    assert at(occ.obstacle_height, 10.1, 3.1) == pytest.approx(1.4)
+    assert at(occ.obstacle_bottom, 10.1, 3.1) == pytest.approx(0.6)
+    assert at(occ.ground, 20.1, 0.1)
+    # with min_obstacle_returns=1 the single echo occupies its cell (the old behaviour)
+    assert at(ground_occupancy(np.vstack([ground, drop]), FRAME, min_obstacle_returns=1).occupied, 6.1, 0.1)

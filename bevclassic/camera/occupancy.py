@@ -42,7 +42,7 @@ class GroundOccupancy:
 
 def ground_occupancy(xyz_ego: np.ndarray, frame: EgoFrame, *, ground_z_m: float = 0.0,
                      min_obstacle_m: float = 0.35, max_height_m: float = 4.0,
-                     ground_tol_m: float = 0.12,
+                     ground_tol_m: float = 0.12, min_obstacle_returns: int = 2,
                      ego_box_m: tuple[float, float, float, float] | None = (-1.2, -1.1, 3.8, 1.1),
                      ) -> GroundOccupancy:
     """Occupied and flat-ground cells from ego-frame points.
@@ -56,6 +56,11 @@ def ground_occupancy(xyz_ego: np.ndarray, frame: EgoFrame, *, ground_z_m: float 
     max_height_m : returns above this (tree crowns, overpasses) do not block the ground.
     ground_tol_m : flat ground: every return of the cell within this of ``ground_z_m``.
         Raised sidewalks (~0.15 m) fail this test on purpose.
+    min_obstacle_returns : a cell is occupied only with at least this many returns above
+        ``min_obstacle_m`` (below ``max_height_m``): a raindrop or a stray echo is one
+        return floating in the air, a car, wall or pole gives several per cell. With 1,
+        the simulated rain clutter (returns 1.5-12 m around the sensor) masked half of the
+        camera's ground (the cell and its 1-pixel dilation), and with it the road seed.
     ego_box_m : (x_min, y_min, x_max, y_max) returns from the ego vehicle's own body
         inside this box are dropped (they would hide every camera's ground).
 
@@ -75,11 +80,15 @@ def ground_occupancy(xyz_ego: np.ndarray, frame: EgoFrame, *, ground_z_m: float 
     idx = rc[ok, 0] * w + rc[ok, 1]
     z = pts[ok, 2] - ground_z_m
     below = z <= max_height_m
+    raised = below & (z >= min_obstacle_m)
+    n_raised = np.bincount(idx[raised], minlength=h * w)
+    # returns of cells with too few raised returns count as not raised (a stray echo)
+    solid = below & (~raised | (n_raised[idx] >= min_obstacle_returns))
     top = np.full(h * w, -np.inf)
-    np.maximum.at(top, idx[below], z[below])
+    np.maximum.at(top, idx[solid], z[solid])
     bottom = np.full(h * w, np.inf)
     np.minimum.at(bottom, idx, z)
-    lifted = below & (z > 2 * ground_tol_m)
+    lifted = solid & (z > 2 * ground_tol_m)
     low = np.full(h * w, np.inf)
     np.minimum.at(low, idx[lifted], z[lifted])
     count = np.bincount(idx, minlength=h * w)

@@ -177,6 +177,9 @@ class FusionSegmenter:
         camera : options of the ``camera`` segmenter (also sets the canvas).
         occupancy_mask : remove lidar-occupied cells and their shadows from the IPM.
         lidar_seed : seed the camera's road colour model with the lidar's flat ground.
+        occupancy_min_returns : raised returns a cell needs to count as occupied for the
+            IPM mask (:func:`~bevclassic.camera.occupancy.ground_occupancy`); 2 ignores the
+            single floating echoes of rain.
         min_support : summed weight needed to decide a class at a pixel: with the default
             night table the camera alone (weights 0.1-0.2) decides nothing where the lidar
             did not look.
@@ -193,6 +196,7 @@ class FusionSegmenter:
         camera: CameraSegmenter.Config = field(default_factory=CameraSegmenter.Config)
         occupancy_mask: bool = True
         lidar_seed: bool = True
+        occupancy_min_returns: int = 2
         min_support: float = 0.3
 
     def __init__(self, config: "FusionSegmenter.Config"):
@@ -230,7 +234,8 @@ class FusionSegmenter:
             if lidar_bev.frame != self.frame:
                 lidar_bev = lidar_bev.resampled(self.frame.resolution, self.frame.shape)
             rasters["lidar"] = lidar_bev.with_classes(CLASSES)
-            occ = ground_occupancy(_read_cloud(inputs).xyz, self.frame)
+            occ = ground_occupancy(_read_cloud(inputs).xyz, self.frame,
+                                   min_obstacle_returns=self.config.occupancy_min_returns)
         if has_cam:
             seed = None
             if occ is not None and self.config.lidar_seed:
