@@ -262,7 +262,7 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
                 errs.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw)))))
             else:
                 errs.append((math.inf, math.inf))
-        e = np.array(errs)
+        e = np.array(errs).reshape(-1, 2)
         if label == configs[0][0] and n_windows:
             # diagnostic: the map itself, seen through the lidar's validity mask
             gq = only_classes(BEVRaster(gt.layers, gt.classes, gt.frame, gt.valid & bev.valid), AV2_MAP_CLASSES)
@@ -280,6 +280,8 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
                              "median_deg": float(np.median(d[:, 1])),
                              "ok_2m_2deg": int(np.sum((d[:, 0] <= 2) & (d[:, 1] <= 2))),
                              "R@5m": float(np.mean(d[:, 0] <= 5))})
+        if not n_windows:
+            continue
         loc_rows.append({"config": label, "n": len(e), "median_m": float(np.median(e[:, 0])),
                          "median_deg": float(np.median(e[:, 1])),
                          "ok_2m_2deg": int(np.sum((e[:, 0] <= 2) & (e[:, 1] <= 2))),

@@ -10,7 +10,8 @@ import pytest
 
 from bevclassic.errors import InputError
 from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
-from bevclassic.lidar import GroundConfig, PointCloud, estimate_ground, lidar_bev, read_point_cloud
+from bevclassic.lidar import (GroundConfig, LidarBEVConfig, PointCloud, estimate_ground, lidar_bev,
+                              read_point_cloud)
 from bevclassic.lidar.accumulate import accumulate
 from bevclassic.lidar.simulate import simulate_sweep, write_sensor_files
 from bevclassic.raster import CLASSES, MapRaster, render_query
@@ -243,6 +244,36 @@ def test_accumulation_moves_earlier_sweeps_into_the_current_frame():
     assert two.valid.sum() > one.valid.sum()
     gt = render_query(town.map, now, FRAME)
     assert _iou_valid(two, gt, "drivable_area") >= 0.85
+
+
+def test_per_sweep_accumulation_keeps_each_sweep_in_its_own_frame():
+    town = _street()
+    now = Pose2D(0.0, -2.0, 0.0)
+    # an earlier sweep turned by 20 deg: its lane box and ring order are its own
+    before = Pose2D(-8.0, -2.5, math.radians(20.0))
+    c_now = simulate_sweep(town, now, rng=np.random.default_rng(6))
+    c_before = simulate_sweep(town, before, rng=np.random.default_rng(7))
+    acc = accumulate([(c_now, Pose2D.identity()), (c_before, now.inverse() @ before)])
+    assert acc.sweep_poses.shape == (2, 4, 4)
+    assert np.allclose(acc.sweep_poses[1][:2, 3], [-8.0, -0.5])
+    gt = render_query(town.map, now, FRAME)
+    fused = lidar_bev(acc, frame=FRAME)
+    one = lidar_bev(c_now, frame=FRAME).raster
+    assert fused.raster.valid.sum() > one.valid.sum()
+    assert _iou_valid(fused.raster, gt, "drivable_area") >= 0.85
+    # the earlier sweep alone, moved into the current frame, sees the same street
+    alone = lidar_bev(accumulate([(c_before, now.inverse() @ before)]), frame=FRAME).raster
+    assert _iou_valid(alone, gt, "drivable_area") >= 0.8
+    with pytest.raises(ValueError, match="accumulation"):
+        lidar_bev(acc, frame=FRAME, config=LidarBEVConfig(accumulation="sum"))
+
+
+def test_segmenter_partial_bev_options_keep_the_other_defaults():
+    from bevclassic.config import from_mapping
+    from bevclassic.segmentation.lidar import LidarSegmenter
+
+    cfg = from_mapping(LidarSegmenter.Config, {"bev": {"close_px": 1}})
+    assert cfg.bev.close_px == 1 and cfg.bev.default_origin_xy == (0.0, 0.0)
 
 
 def test_segmenter_reads_written_sensor_files(tmp_path):

@@ -49,15 +49,18 @@ def accumulate(clouds_with_rel_poses: Iterable[tuple[PointCloud, object]]) -> Po
     -------
     PointCloud
         All points in the current ego frame, with ``sweep`` (index into the input
-        order) and ``origins`` (each sweep's sensor position in the current frame).
+        order), ``origins`` (each sweep's sensor position in the current frame) and
+        ``sweep_poses`` (each sweep's ego frame in the current frame, 4x4).
         Intensity / ring are kept when every sweep has them.
     """
     items = list(clouds_with_rel_poses)
     if not items:
         raise ValueError("accumulate needs at least one sweep")
-    parts, origins = [], []
+    parts, origins, poses = [], [], []
     for k, (cloud, rel) in enumerate(items):
-        moved = cloud.transformed(relative_matrix(rel))
+        m = relative_matrix(rel)
+        poses.append(m)
+        moved = cloud.transformed(m)
         org = moved.origins if moved.origins is not None else np.zeros((1, 3))
         origins.append(org[0])
         parts.append(PointCloud(moved.xyz, moved.intensity, moved.ring, cloud.n_dropped,
@@ -65,4 +68,4 @@ def accumulate(clouds_with_rel_poses: Iterable[tuple[PointCloud, object]]) -> Po
     merged = PointCloud.concatenate(parts)
     sweep = np.concatenate([p.sweep for p in parts])
     return PointCloud(merged.xyz, merged.intensity, merged.ring, merged.n_dropped, sweep,
-                      np.asarray(origins))
+                      np.asarray(origins), np.asarray(poses))

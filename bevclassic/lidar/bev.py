@@ -62,6 +62,13 @@ class LidarBEVConfig:
     road_surface_sigma_m: float = 3.0
     #: smoothing of the ground surface that the road level is measured against, metres
     level_smooth_m: float = 8.0
+    #: that reference: "smooth" (Gaussian of the ground surface) or "low" (the lowest ground
+    #: within ``level_smooth_m``, lightly smoothed: follows slopes like the Gaussian, but next
+    #: to a road it stays at road level, so a curb step into raised ground is not halved)
+    level_reference: str = "smooth"
+    #: polar bins without ground returns borrow the level of returns this many azimuth bins
+    #: away at the same range (rings are sampled more sparsely than the bins)
+    azimuth_fill_bins: int = 0
     #: with a curb detection between two returns, this fraction of a curb step is enough
     curb_hint_factor: float = 0.5
     #: ... but never less than this (real returns are noisy at the 2-3 cm level), metres
@@ -109,6 +116,10 @@ class LidarBEVConfig:
     close_px: int = 2
     #: sensor origin(s) in the ego frame when the cloud does not carry them, metres
     default_origin_xy: tuple[float, float] = (0.0, 0.0)
+    #: accumulated sweeps: "per_sweep" builds each sweep's BEV in its own ego frame (its own
+    #: ground, curbs, lane level and ring order) and averages the class evidence of the sweeps
+    #: that observed each cell; "merged" runs one front end on the merged cloud
+    accumulation: str = "per_sweep"
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,6 +169,28 @@ class LidarBEV:
     curb: np.ndarray
     markings: Markings
     n_points: int
+
+
+def _level_reference(ground: GroundModel, cfg: "LidarBEVConfig") -> GroundModel:
+    """The surface the road level is measured against (see ``LidarBEVConfig.level_reference``)."""
+    if cfg.level_reference == "smooth":
+        return smoothed(ground, cfg.level_smooth_m)
+    if cfg.level_reference != "low":
+        raise ValueError(f"level_reference must be 'smooth' or 'low', got {cfg.level_reference!r}")
+    from scipy.ndimage import gaussian_filter, minimum_filter
+
+    size = 2 * int(round(cfg.level_smooth_m / ground.cell_m)) + 1
+    smooth = smoothed(ground, cfg.level_smooth_m).height.astype(np.float64)
+    # only cells with their own ground returns: interpolated cells are guesses
+    own = np.where(ground.support, ground.height.astype(np.float64), np.inf)
+    low = minimum_filter(own, size=size, mode="nearest")
+    low = np.where(np.isfinite(low), low, smooth)
+    # on a slope the minimum sits lower than the ground by slope x half the window: add that
+    # offset back, averaged widely (the local bias next to raised ground is diluted, the
+    # slope's offset is kept), so heights above the reference stay near 0 on the road
+    offset = gaussian_filter(smooth - low, 2.0 * cfg.level_smooth_m / ground.cell_m, mode="nearest")
+    h = gaussian_filter(low, 1.0, mode="nearest") + offset
+    return GroundModel(h.astype(np.float32), ground.support, ground.cell_m, ground.origin_m, ground.plane)
 
 
 def _cell_index(frame: EgoFrame, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -506,6 +539,14 @@ xyz: np.ndarray, hgt: np.ndarray, hroad: np.ndarray, is_curb_point: np.ndarray,
     gsel = (hr > -0.3) & (hr < cfg.walkway_max_rise_m) & ~is_obst
     gcnt = count(gsel)
     gsum = np.bincount(flat[gsel], weights=hr[gsel], minlength=n).reshape(na, nr)
+    if cfg.azimuth_fill_bins > 0:
+        # empty bins take the returns of their azimuth neighbours (circular), own bins keep theirs
+        k = cfg.azimuth_fill_bins
+        nsum = sum(np.roll(gsum, d, 0) for d in range(-k, k + 1))
+        ncnt = sum(np.roll(gcnt, d, 0) for d in range(-k, k + 1))
+        empty = gcnt == 0
+        gsum = np.where(empty, nsum, gsum)
+        gcnt = np.where(empty, ncnt, gcnt)
     level = np.where(gcnt > 0, gsum / np.maximum(gcnt, 1), np.nan)
 
     idx = np.arange(nr)[None, :]
@@ -567,10 +608,53 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     -------
     LidarBEV
     """
-    import cv2
-
     cfg = config or LidarBEVConfig()
     frame = frame or EgoFrame.square(100.0, 0.5)
+    if cfg.accumulation not in ("per_sweep", "merged"):
+        raise ValueError(f"accumulation must be 'per_sweep' or 'merged', got {cfg.accumulation!r}")
+    n_sweeps = 0 if cloud.sweep is None else len(np.unique(cloud.sweep))
+    if cfg.accumulation == "per_sweep" and n_sweeps > 1 and cloud.sweep_poses is not None:
+        return _per_sweep_bev(cloud, frame, cfg, classes)
+    return _single_bev(cloud, frame, cfg, classes)
+
+
+def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes) -> LidarBEV:
+    """Each sweep's BEV in its own ego frame, warped into the current one; per cell the class
+    evidence is the mean over the sweeps that observed it, valid where any did.
+
+    Statistics, ground, barriers and marking segments are those of the current sweep (the
+    one whose pose is closest to the current ego frame)."""
+    from ..geometry import Pose2D, pixel_transform, warp_layers
+
+    P = frame.pixel_from_ego()
+    poses = cloud.sweep_poses
+    current = int(np.argmin([np.linalg.norm(m[:2, 3]) + abs(np.arctan2(m[1, 0], m[0, 0])) for m in poses]))
+    acc = cnt = None
+    base = None
+    for s in range(len(poses)):
+        sel = cloud.sweep == s
+        if not np.any(sel):
+            continue
+        inv = np.linalg.inv(poses[s])
+        xyz = cloud.xyz[sel].astype(np.float64) @ inv[:3, :3].T + inv[:3, 3]
+        org = cloud.origins[s] @ inv[:3, :3].T + inv[:3, 3] if cloud.origins is not None else np.zeros(3)
+        own = PointCloud(xyz.astype(np.float32), None if cloud.intensity is None else cloud.intensity[sel],
+                         None if cloud.ring is None else cloud.ring[sel], 0, None, org[None])
+        out = _single_bev(own, frame, cfg, classes)
+        M = pixel_transform(P, Pose2D.from_matrix(poses[s]), P)
+        rv = out.raster.valid
+        lay = warp_layers(out.raster.layers * rv, M, frame.shape, interpolation="nearest")
+        val = warp_layers(rv.astype(np.float32), M, frame.shape, interpolation="nearest")
+        acc, cnt = (lay, val) if acc is None else (acc + lay, cnt + val)
+        if s == current or base is None:
+            base = out
+    raster = BEVRaster((acc / np.maximum(cnt, 1.0)).astype(np.float32), tuple(classes), frame, cnt > 0)
+    return LidarBEV(raster, base.stats, base.ground, base.obstacle, base.curb, base.markings, len(cloud))
+
+
+def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes) -> LidarBEV:
+    import cv2
+
     xyz = cloud.xyz
     origins = cloud.origins if cloud.origins is not None else np.array([[*cfg.default_origin_xy, 0.0]])
     sweep = cloud.sweep if cloud.sweep is not None else np.zeros(len(xyz), np.int16)
@@ -578,7 +662,7 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     hgt = ground.height_above(xyz)
     is_ground = np.abs(hgt) < cfg.ground_tol_m
     # heights above a strongly smoothed ground: slopes gone, curb steps kept
-    level_ref = smoothed(ground, cfg.level_smooth_m)
+    level_ref = _level_reference(ground, cfg)
     hroad = level_ref.height_above(xyz)
 
     curb = _curb_cells(frame, xyz, hgt, cfg)

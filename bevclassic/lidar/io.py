@@ -50,6 +50,9 @@ class PointCloud:
         Index of the sweep each point comes from (accumulated clouds).
     origins : ndarray, (S, 3) float64 or None
         Sensor position of each sweep in the cloud's frame (the rays start there).
+    sweep_poses : ndarray, (S, 4, 4) float64 or None
+        Each sweep's own ego frame in the cloud's frame (accumulated clouds), so a sweep
+        can be moved back into its own frame.
     """
 
     xyz: np.ndarray
@@ -58,6 +61,7 @@ class PointCloud:
     n_dropped: int = 0
     sweep: np.ndarray | None = None
     origins: np.ndarray | None = None
+    sweep_poses: np.ndarray | None = None
 
     def __post_init__(self):
         xyz = np.asarray(self.xyz, np.float32)
@@ -83,6 +87,11 @@ class PointCloud:
         if self.origins is not None:
             org = np.asarray(self.origins, np.float64).reshape(-1, 3)
             object.__setattr__(self, "origins", org)
+        if self.sweep_poses is not None:
+            sp = np.asarray(self.sweep_poses, np.float64).reshape(-1, 4, 4)
+            if not np.all(np.isfinite(sp)):
+                raise ValueError("sweep_poses has NaN or inf entries")
+            object.__setattr__(self, "sweep_poses", sp)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -96,13 +105,14 @@ class PointCloud:
         # the sensor origin moves with the points (the origin of the source frame if unknown)
         org = self.origins if self.origins is not None else np.zeros((1, 3))
         org = org @ T[:3, :3].T + T[:3, 3]
+        sp = None if self.sweep_poses is None else T[None] @ self.sweep_poses
         return PointCloud(xyz.astype(np.float32), self.intensity, self.ring, self.n_dropped,
-                          self.sweep, org)
+                          self.sweep, org, sp)
 
     def subset(self, mask: np.ndarray) -> "PointCloud":
         return PointCloud(self.xyz[mask], None if self.intensity is None else self.intensity[mask],
                           None if self.ring is None else self.ring[mask], self.n_dropped,
-                          None if self.sweep is None else self.sweep[mask], self.origins)
+                          None if self.sweep is None else self.sweep[mask], self.origins, self.sweep_poses)
 
     @staticmethod
     def concatenate(clouds: list["PointCloud"]) -> "PointCloud":
