@@ -14,9 +14,19 @@ aligner's documented ``CONFIDENCE_THRESHOLD``, and the share of those within 2 m
 (the precision a user gets by rejecting low-confidence fixes); AUC = probability
 that a right answer (<= 2 m) gets a higher confidence than a wrong one.
 
-Example (the committed table)::
+The committed tables are made in two runs, so the expensive correlation rows can be
+re-run alone (about 15 min on 2 quiet cores) and the feature aligners, whose code
+changes rarely, separately::
 
-    python eval/bench_alignment.py --n 300 --workers 2 --out eval/results/alignment.md
+    python eval/bench_alignment.py --n 100 --aligners orb sift sift:model=homography akaze \
+        --workers 2 --out eval/results/alignment_features.md
+    python eval/bench_alignment.py --n 300 --aligners correlation ecc --workers 2 \
+        --carry eval/results/alignment_features.md --out eval/results/alignment.md
+
+``--carry`` copies the rows of aligners not run now from a previous table and marks
+them "(carried)". Tuning runs use other town seeds (``--seed-base 5000``) and may
+reuse coarse answers (``--coarse-cache``); ``--selection`` runs the e2e condition
+through the localizer's candidate selection (``bevclassic.localizer.align_candidates``).
 """
 from __future__ import annotations
 
@@ -80,15 +90,15 @@ def _stage(kind: str, spec: str):
     return _stages[(kind, spec)]
 
 
-def make_sample(level: str, index: int):
-    """(town, true pose, window, grid, query, seeded hypothesis) of sample ``index``."""
+def make_sample(level: str, index: int, seed_base: int = SEED_BASE):
+    """(true pose, window, grid, query, seeded hypothesis) of sample ``index``."""
     from bevclassic.geometry import Pose2D, wrap_angle
     from bevclassic.grid import SearchGrid
     from bevclassic.protocol import perturbed_window, sample_rng
     from bevclassic.raster import render_query
     from bevclassic.synth import corrupt, sample_drive_pose
 
-    seed = SEED_BASE + index // QUERIES_PER_TOWN
+    seed = seed_base + index // QUERIES_PER_TOWN
     town = _town(seed)
     rng = sample_rng(seed, index, stream=0)
     pose = sample_drive_pose(town, rng, margin_m=60.0)
@@ -102,34 +112,67 @@ def make_sample(level: str, index: int):
     return pose, window, grid, query, hyp
 
 
-def run_task(task) -> list[dict]:
-    """Worker: every aligner x condition on a list of sample indices of one level."""
+def _candidate_to_json(c) -> dict:
+    pose = None if c.pose is None else [c.pose.x, c.pose.y, c.pose.yaw]
+    return {"cell": list(c.cell), "score": float(c.score), "pose": pose,
+            "headings": [[float(y), float(v)] for y, v in c.headings]}
+
+
+def _candidate_from_json(d):
+    from bevclassic.geometry import Pose2D
+    from bevclassic.stages import Candidate
+
+    pose = None if d["pose"] is None else Pose2D(*d["pose"])
+    return Candidate(tuple(d["cell"]), d["score"], pose, tuple(tuple(h) for h in d["headings"]))
+
+
+def coarse_answer(task: dict, level: str, i: int, window, grid, query):
+    """(candidates, margin, coarse seconds) of the retriever, from the cache when given."""
+    key = f"{task['seed_base']}/{level}/{i}/{task['retriever']}"
+    cache = task["coarse_cache"]
+    if cache is not None and key in cache:
+        d = cache[key]
+        return [_candidate_from_json(c) for c in d["candidates"]], d["margin"], d["s"], None
+    ret = _stage("retriever", task["retriever"])
+    t = time.process_time()
+    index = ret.prepare(window, grid)
+    r = ret.retrieve(query, index)
+    t_coarse = time.process_time() - t
+    cands = list(r.candidates) if r.ok else []
+    entry = {"key": key, "candidates": [_candidate_to_json(c) for c in cands[:10]],
+             "margin": float(r.margin), "s": t_coarse}
+    return cands, float(r.margin), t_coarse, entry
+
+
+def run_task(task: dict) -> tuple[list[dict], list[dict]]:
+    """Worker: every aligner x condition on a list of sample indices of one level.
+
+    Returns the records and the new coarse-cache entries.
+    """
     import cv2
 
     from bevclassic.stages import Candidate
 
     cv2.setNumThreads(1)
-    level, indices, aligners, conditions, retriever, features_end = task
-    out = []
-    for i in indices:
-        if i >= features_end:
+    level, aligners, conditions = task["level"], task["aligners"], task["conditions"]
+    out, new_cache = [], []
+    for i in task["indices"]:
+        if i >= task["features_end"]:
             aligners = tuple(a for a in aligners if parse_aligner(a)[0] not in SEEDLESS)
-        pose, window, grid, query, hyp = make_sample(level, i)
+        pose, window, grid, query, hyp = make_sample(level, i, task["seed_base"])
         true_cell = grid.cell_of(pose.xy)
         cands = {}
         if "block" in conditions:
-            cands["block"] = (Candidate(true_cell, 1.0), 0.0)
+            cands["block"] = (Candidate(true_cell, 1.0), 0.0, None)
         if "seeded" in conditions:
-            cands["seeded"] = (Candidate(true_cell, 1.0, hyp), 0.0)
+            cands["seeded"] = (Candidate(true_cell, 1.0, hyp), 0.0, None)
         if "e2e" in conditions:
-            ret = _stage("retriever", retriever)
-            t = time.process_time()
-            index = ret.prepare(window, grid)
-            r = ret.retrieve(query, index)
-            t_coarse = time.process_time() - t
-            cands["e2e"] = (r.best, t_coarse) if r.ok and r.best is not None else (None, t_coarse)
+            ranked, margin, t_coarse, entry = coarse_answer(task, level, i, window, grid, query)
+            if entry is not None:
+                new_cache.append(entry)
+            cands["e2e"] = (ranked[0] if ranked else None, t_coarse, (ranked, margin))
         done = {}
-        for cond, (cand, t_coarse) in cands.items():
+        for cond, (cand, t_coarse, coarse) in cands.items():
             for spec in sorted(aligners, key=lambda a: a != "correlation"):
                 if cond == "seeded" and parse_aligner(spec)[0] in SEEDLESS:
                     continue
@@ -151,6 +194,12 @@ def run_task(task) -> list[dict]:
                     t = time.process_time()
                     a = al.refine_alignment(query, window, seed)
                     ms = seed_ms + 1000 * (time.process_time() - t)
+                elif cond == "e2e" and task["selection"] is not None:
+                    t = time.process_time()
+                    a, picked = select_alignment(al, query, window, grid, coarse[0], coarse[1],
+                                                 task["selection"])
+                    ms = 1000 * (time.process_time() - t)
+                    rec["picked_rank"] = picked
                 else:
                     t = time.process_time()
                     a = al.align(query, window, grid, cand)
@@ -162,9 +211,27 @@ def run_task(task) -> list[dict]:
                            err=pose.distance(a.pose) if has else math.inf,
                            yaw=math.degrees(a.pose.yaw_error(pose)) if has else math.inf,
                            err_any=pose.distance(a.pose) if a.pose is not None else math.inf,
-                           reason=a.reason)
+                           reason=a.reason, margin=coarse[1] if coarse else None)
+                if cond == "e2e":
+                    rec["truth_rank"] = next((k for k, c in enumerate(coarse[0])
+                                              if grid.cells_within(c.cell, true_cell, 0)), None)
                 out.append(rec)
-    return out
+    return out, new_cache
+
+
+def select_alignment(aligner, query, window, grid, ranked, margin, selection: dict):
+    """The localizer's candidate selection (``bevclassic.localizer.select``) on a retrieval."""
+    from bevclassic.localizer import LocalizerConfig, align_candidates
+    from bevclassic.stages import Retrieval
+
+    import numpy as np
+
+    cfg = LocalizerConfig.from_mapping(selection)
+    r = Retrieval(tuple(ranked), np.zeros((grid.cells, grid.cells)), margin)
+    aligned, chosen = align_candidates(aligner, query, window, grid, r, cfg)
+    if chosen is None:
+        return aligned[0].alignment, 0
+    return aligned[chosen].alignment, aligned[chosen].rank
 
 
 def _auc(conf, right) -> float:
@@ -230,7 +297,8 @@ def render(rows: dict, args, wall_s: float) -> str:
     lines = ["# Fine alignment benchmark (synthetic towns, held-out seeds)", "",
              "Reproduce with:", "", "```", "python " + " ".join(["eval/bench_alignment.py"] + args.argv),
              "```", "",
-             f"Towns `make_town(seed)` (1 km, organic) with seeds {SEED_BASE}+, "
+             f"Towns `make_town(seed)` (1 km, organic) with seeds {args.seed_base}+ "
+             f"({'held out' if args.seed_base == SEED_BASE else 'NOT the held-out seeds: tuning'}), "
              f"{QUERIES_PER_TOWN} queries per town; queries `corrupt(render_query(...), level)`; "
              "window by `perturbed_window` (500 m, +-200 m). Conditions: `block` = true cell, no "
              f"hypothesis (360 deg sweep); `seeded` = true cell + hypothesis N(0, {SEED_SIGMA_M:g} m), "
@@ -243,8 +311,25 @@ def render(rows: dict, args, wall_s: float) -> str:
              "R@2m 52-54 %.", ""]
     head = ("| level | condition | aligner | n | R@1m | R@2m | R@5m | R@10m | H@1° | H@3° | H@5° | "
             "med m | med ° | ms/q | ok % | conf>=thr % | prec@thr % | AUC |")
+    if args.selection is not None:
+        lines += [f"e2e candidate selection: the localizer's `align_candidates` with "
+                  f"`{json.dumps(args.selection)}` (ms includes every aligned candidate).", ""]
+    if args.cache_used:
+        lines += [f"Coarse answers were read from the cache `{args.coarse_cache}` where present "
+                  "(coarse ms are those of the run that filled it).", ""]
+    carried = {k: v for k, v in args.carried.items() if k not in rows}
+    if carried:
+        lines += [f"Rows marked **(carried)** were NOT run now: they are copied from `{args.carry}` "
+                  "(aligners whose code did not change; their e2e rows used that table's coarse "
+                  "stage).", ""]
     lines += [head, "|" + "|".join(["---"] * 18) + "|"]
-    for key in sorted(rows, key=lambda k: (LEVELS.index(k[0]), CONDITIONS.index(k[1]), k[2])):
+    everything = {**{k: None for k in carried}, **rows}
+    for key in sorted(everything, key=lambda k: (LEVELS.index(k[0]), CONDITIONS.index(k[1]), k[2])):
+        if key in carried:
+            cells = carried[key].strip().strip("|").split("|")
+            cells[2] = f" `{key[2]}` **(carried)** "
+            lines.append("|" + "|".join(cells) + "|")
+            continue
         r = rows[key]
         lines.append(
             f"| {key[0]} | {key[1]} | `{key[2]}` | {r['n']} | {_pct(r['R@1m'])} | {_pct(r['R@2m'])} | "
@@ -262,6 +347,18 @@ def render(rows: dict, args, wall_s: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def parse_carried(path: Path) -> dict:
+    """Rows of a previous table written by this script: (level, condition, aligner) -> line."""
+    rows = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 18 and cells[0] in LEVELS and cells[1] in CONDITIONS:
+            rows[(cells[0], cells[1], cells[2].strip("`"))] = line
+    if not rows:
+        raise SystemExit(f"{path}: no table rows to carry over")
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=300, help="queries per level")
@@ -273,6 +370,17 @@ def main(argv=None) -> int:
     p.add_argument("--features-n", type=int, default=None,
                    help="run the feature aligners on the first N queries per level only (default: all)")
     p.add_argument("--start", type=int, default=0, help="first sample index")
+    p.add_argument("--seed-base", type=int, default=SEED_BASE,
+                   help=f"first town seed (default {SEED_BASE}: held out; tune on another range)")
+    p.add_argument("--selection", type=json.loads, default=None,
+                   help="e2e: align candidates as the localizer does with these LocalizerConfig "
+                        "keys (JSON, e.g. '{\"top_k\": 2, \"select\": \"ncc\"}'); default: top cell only")
+    p.add_argument("--coarse-cache", type=Path, default=None,
+                   help="JSON lines of coarse answers (read, then extended): reruns skip the "
+                        "retriever (tuning only; the table says when it was used)")
+    p.add_argument("--carry", type=Path, default=None,
+                   help="a previous table of this script: its rows for (level, condition, aligner) "
+                        "not run now are copied, marked as carried over")
     p.add_argument("--workers", type=int, default=1, help="processes (at most 2 on the shared machine)")
     p.add_argument("--out", type=Path, default=None, help="markdown table to write")
     p.add_argument("--records", type=Path, default=None, help="also write every record (JSON lines)")
@@ -288,6 +396,17 @@ def main(argv=None) -> int:
         except Exception as e:  # noqa: BLE001 - say why the column is missing and go on
             print(f"e2e skipped: {e}", file=sys.stderr)
             args.conditions = [c for c in args.conditions if c != "e2e"]
+    if args.selection is not None:
+        from bevclassic.localizer import LocalizerConfig
+
+        LocalizerConfig.from_mapping(args.selection)  # unknown keys fail before any work
+    cache: dict = {}
+    if args.coarse_cache is not None and args.coarse_cache.exists():
+        for line in args.coarse_cache.read_text().splitlines():
+            d = json.loads(line)
+            cache[d["key"]] = d
+    args.cache_used = args.coarse_cache is not None
+    args.carried = parse_carried(args.carry) if args.carry is not None else {}
     idx = list(range(args.start, args.start + args.n))
     features_n = args.n if args.features_n is None else min(args.n, args.features_n)
     # one task per (level, town): each worker builds a town once
@@ -296,12 +415,18 @@ def main(argv=None) -> int:
         for t in range(idx[0] // QUERIES_PER_TOWN, idx[-1] // QUERIES_PER_TOWN + 1):
             chunk = [i for i in idx if i // QUERIES_PER_TOWN == t]
             for s in range(0, len(chunk), 10):
-                tasks.append((level, chunk[s:s + 10], tuple(args.aligners), tuple(args.conditions),
-                              args.retriever, args.start + features_n))
+                keys = [f"{args.seed_base}/{level}/{i}/{args.retriever}" for i in chunk[s:s + 10]]
+                tasks.append({"level": level, "indices": chunk[s:s + 10],
+                              "aligners": tuple(args.aligners), "conditions": tuple(args.conditions),
+                              "retriever": args.retriever, "features_end": args.start + features_n,
+                              "seed_base": args.seed_base, "selection": args.selection,
+                              "coarse_cache": ({k: cache[k] for k in keys if k in cache}
+                                               if args.cache_used else None)})
     # interleave the levels so that a partial run covers all of them
-    tasks.sort(key=lambda t: (t[1][0], LEVELS.index(t[0])))
+    tasks.sort(key=lambda t: (t["indices"][0], LEVELS.index(t["level"])))
     t0 = time.time()
     records: list[dict] = []
+    new_cache: list[dict] = []
 
     def write(partial: str = "") -> str:
         text = render(summarize(records), args, time.time() - t0)
@@ -315,6 +440,11 @@ def main(argv=None) -> int:
                 for r in records:
                     f.write(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                         for k, v in r.items()}) + "\n")
+        if args.coarse_cache is not None and new_cache:
+            with open(args.coarse_cache, "a") as f:
+                for e in new_cache:
+                    f.write(json.dumps(e) + "\n")
+            new_cache.clear()
         return text
 
     def progress(k: int) -> None:
@@ -326,12 +456,15 @@ def main(argv=None) -> int:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(args.workers) as pool:
-            for k, rs in enumerate(pool.imap_unordered(run_task, tasks)):
+            for k, (rs, cs) in enumerate(pool.imap_unordered(run_task, tasks)):
                 records += rs
+                new_cache.extend(cs)
                 progress(k)
     else:
         for k, task in enumerate(tasks):
-            records += run_task(task)
+            rs, cs = run_task(task)
+            records += rs
+            new_cache.extend(cs)
             progress(k)
     print(write())
     return 0
