@@ -10,8 +10,13 @@ stage is picked by name from :mod:`bevclassic.registry` with its own options::
     result.pose, result.ok, result.reason, result.timings
 
 The coarse stage ranks the grid cells; the fine stage aligns the ``top_k`` best
-distinct candidates (3x3 blocks that do not overlap an earlier one) and keeps the
-most confident estimate. Nothing here reads a sample's ground-truth pose.
+distinct candidates (3x3 blocks that do not overlap an earlier one; with
+``top_k_margin`` < 1 only when the coarse margin is below it) and keeps one
+estimate: the most confident (``select: confidence``) or the one whose pose scores
+the highest masked NCC of the query against the map at the map's resolution
+(``select: ncc``: the same score for every block, unlike an aligner's confidence,
+which measures peak uniqueness inside its own block). Nothing here reads a
+sample's ground-truth pose.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ from .raster import BEVRaster, MapRaster
 from .stages import Alignment, Candidate, Retrieval, SensorInput
 
 __all__ = ["StageConfig", "LocalizerConfig", "Localizer", "LocalizationResult", "AlignedCandidate",
-           "WindowCache"]
+           "WindowCache", "align_candidates"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +70,14 @@ class LocalizerConfig:
     fuse : {"mean", "max"}
         How frames are fused (:func:`bevclassic.segmentation.query.accumulate_frames`).
     top_k : int
-        Coarse candidates to align; the most confident alignment wins.
+        Coarse candidates to align at most; ``select`` picks the winner.
+    top_k_margin : float
+        Candidates after the first are aligned only when the retrieval's margin is
+        below this (an unambiguous coarse answer is not second-guessed); 1 = always.
+    select : {"confidence", "ncc"}
+        Winner among the aligned candidates: the highest aligner confidence, or the
+        highest masked NCC of the query at the aligned pose
+        (:func:`bevclassic.alignment.correlation.placement_ncc`), comparable across blocks.
     distinct_radius : int
         A candidate whose cell lies within this many rows/cols of an already aligned
         candidate is skipped (its 3x3 block was searched already); 0 aligns every one.
@@ -79,6 +91,8 @@ class LocalizerConfig:
     frames: int = 1
     fuse: Literal["mean", "max"] = "mean"
     top_k: int = 1
+    top_k_margin: float = 1.0
+    select: Literal["confidence", "ncc"] = "confidence"
     distinct_radius: int = 1
     min_confidence: float = 0.0
 
@@ -87,6 +101,8 @@ class LocalizerConfig:
             raise ValueError(f"frames must be >= 1, got {self.frames}")
         if self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if not 0.0 <= self.top_k_margin <= 1.0:
+            raise ValueError(f"top_k_margin must be in [0, 1], got {self.top_k_margin}")
         if self.distinct_radius < 0:
             raise ValueError(f"distinct_radius must be >= 0, got {self.distinct_radius}")
         if not 0.0 <= self.min_confidence <= 1.0:
@@ -108,6 +124,8 @@ class AlignedCandidate:
     candidate: Candidate
     alignment: Alignment
     seconds: float
+    #: what ``select`` compared: the confidence, or the placement NCC (-1 when not ok)
+    score: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -262,23 +280,11 @@ class Localizer:
         if not retrieval.ok or not retrieval.candidates:
             return finish(False, None, f"retrieval: {retrieval.reason or 'no candidates'}", 0.0, [], None)
 
-        aligned: list[AlignedCandidate] = []
-        for rank, cand in enumerate(retrieval.candidates):
-            if len(aligned) >= self.config.top_k:
-                break
-            if any(SearchGrid.cells_within(cand.cell, a.candidate.cell, self.config.distinct_radius)
-                   for a in aligned) and self.config.distinct_radius > 0:
-                continue
-            ta = time.perf_counter()
-            al = self.aligner.align(fused, window, grid, cand)
-            aligned.append(AlignedCandidate(rank, cand, al, time.perf_counter() - ta))
+        aligned, chosen = align_candidates(self.aligner, fused, window, grid, retrieval, self.config)
         t["align"] = time.perf_counter() - t4
-
-        good = [i for i, a in enumerate(aligned) if a.alignment.ok and a.alignment.pose is not None]
-        if not good:
+        if chosen is None:
             reasons = "; ".join(f"#{a.rank} {a.alignment.reason or 'failed'}" for a in aligned)
             return finish(False, None, f"alignment: {reasons}", 0.0, aligned, None)
-        chosen = max(good, key=lambda i: aligned[i].alignment.confidence)
         best = aligned[chosen].alignment
         if best.confidence < self.config.min_confidence:
             return finish(False, None, f"declined: confidence {best.confidence:.3f} < min_confidence "
@@ -310,6 +316,44 @@ class Localizer:
         result.timings["prepare"] = prep
         result.timings["total"] += prep
         return result
+
+
+def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchGrid,
+                     retrieval: Retrieval, config: LocalizerConfig
+                     ) -> tuple[list[AlignedCandidate], int | None]:
+    """Align the candidates ``config`` asks for and pick one (see :class:`LocalizerConfig`).
+
+    Returns the aligned candidates in rank order and the index of the winner
+    (None when no alignment is ok).
+    """
+    k = config.top_k if retrieval.margin < config.top_k_margin else 1
+    aligned: list[AlignedCandidate] = []
+    for rank, cand in enumerate(retrieval.candidates):
+        if len(aligned) >= k:
+            break
+        if config.distinct_radius > 0 and any(
+                SearchGrid.cells_within(cand.cell, a.candidate.cell, config.distinct_radius)
+                for a in aligned):
+            continue
+        ta = time.perf_counter()
+        al = aligner.align(query, window, grid, cand)
+        aligned.append(AlignedCandidate(rank, cand, al, time.perf_counter() - ta, float(al.confidence)))
+    if config.select == "ncc" and len(aligned) > 1:
+        # one score for every block (only needed when there is something to compare)
+        aligned = [AlignedCandidate(a.rank, a.candidate, a.alignment, a.seconds,
+                                    _ncc_score(query, window, a.alignment)) for a in aligned]
+    good = [i for i, a in enumerate(aligned) if a.alignment.ok and a.alignment.pose is not None]
+    if not good:
+        return aligned, None
+    return aligned, max(good, key=lambda i: aligned[i].score)
+
+
+def _ncc_score(query: BEVRaster, window: MapRaster, alignment: Alignment) -> float:
+    if not alignment.ok or alignment.pose is None:
+        return -1.0
+    from .alignment.correlation import placement_ncc
+
+    return placement_ncc(query, window, alignment.pose)
 
 
 def load_inputs(dataset, sample, *, frames: int = 1) -> tuple[SensorInput, list[tuple[BEVRaster, Pose2D]]]:

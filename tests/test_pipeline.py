@@ -337,3 +337,33 @@ def test_frames_config_uses_the_most_recent_history(tmp_path):
     _, h3 = load_inputs(d, d["a"], frames=3)
     assert h1 == [] and [p.x for _, p in h3] == [-4.0, -2.0]  # oldest first, the two most recent
     assert h3[-1][0].layers[2].all()
+
+
+def test_ncc_selection_compares_blocks_by_one_score_and_margin_gates_the_second_cell():
+    """A confident wrong answer in the top cell loses to the right pose of the second cell
+    under ``select: ncc`` (the query's NCC at each pose), not under ``select: confidence``;
+    with a coarse margin above ``top_k_margin`` the second cell is not aligned at all."""
+    from bevclassic.localizer import Localizer
+    from bevclassic.stages import SensorInput
+
+    m = _map(seed=3)
+    grid = SearchGrid((1000.0, 2000.0, 1500.0, 2500.0), 10)
+    window = m.crop(grid.window)
+    good = Pose2D(1275.0, 2230.0, 0.4)
+    wrong = Pose2D(1030.0, 2470.0, -1.0)
+    q = render_query(m, good)
+    PLANTED[digest(q.layers)] = {"cell": (0, 0), "more": [(5, 5)],
+                                 "poses": {(0, 0): (wrong, 0.9), (5, 5): (good, 0.3)}}
+    inputs = SensorInput({}, {}, None, q)
+    by_conf = Localizer(dict(TEST_CONFIG, top_k=2)).localize(inputs, window, grid)
+    assert by_conf.pose == wrong
+    by_ncc = Localizer(dict(TEST_CONFIG, top_k=2, select="ncc")).localize(inputs, window, grid)
+    assert by_ncc.pose == good and by_ncc.cell == (0, 0)
+    assert by_ncc.aligned[1].score > 0.98  # the rendering itself, re-sampled once
+    assert by_ncc.aligned[0].score < 0.5
+    # the planted retrieval's margin is 0.4: above top_k_margin 0.3, only the top cell is aligned
+    gated = Localizer(dict(TEST_CONFIG, top_k=2, select="ncc", top_k_margin=0.3)).localize(
+        inputs, window, grid)
+    assert [a.candidate.cell for a in gated.aligned] == [(0, 0)] and gated.pose == wrong
+    with pytest.raises(ConfigError, match="top_k_margin"):
+        Localizer(dict(TEST_CONFIG, top_k_margin=1.5))

@@ -50,12 +50,12 @@ from ..registry import register
 from ..stages import Alignment, Candidate
 from ._ncc import (MapSpectrum, map_variance, masked_ncc, masked_ncc_local, masked_ncc_shared_var,
                    parabolic_offset, subpixel_peak)
-from ._search import (SearchRegion, common_classes, map_canvas, query_at, query_to_window_transform,
+from ._search import (SearchRegion, canvas_ncc, common_classes, map_canvas, query_at, query_to_window_transform,
                       rotate_query, rotated_canvas_frame, search_region, seed_headings,
                       valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
-           "correlation_search"]
+           "correlation_search", "placement_ncc"]
 
 #: answers at or above this confidence are the trustworthy ones
 CONFIDENCE_THRESHOLD = 0.3
@@ -202,6 +202,19 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
         return None, 0.0, 0.0, debug
     # states: (yaw_deg, xy, score at the current level, level-0 score, is the seed's)
     states = [(float(yaws[k]), xy0[r, c], s0, s0, False) for k, r, c, s0 in picks]
+    if seeds and cfg.hypothesis_per_seed:
+        # one hypothesis per heading seed: on a long road the best peaks can all lie on
+        # one ridge (e.g. the 180 deg flip) and crowd out the other seed's basin
+        for sd in seeds:
+            span = _circ_diff_deg(yaws, math.degrees(sd)) <= cfg.seed_span_deg + 1e-6
+            sub = np.where(span[:, None, None], vol, -np.inf)
+            k, r, c = np.unravel_index(int(np.argmax(sub)), vol.shape)
+            if not np.isfinite(sub[k, r, c]):
+                continue
+            if not any(np.hypot(*(st[1] - xy0[r, c])) < cfg.hypothesis_spacing_m
+                       and _circ_diff_deg(st[0], yaws[k]) < cfg.hypothesis_spacing_deg for st in states):
+                states.append((float(yaws[k]), xy0[r, c], float(sub[k, r, c]), float(sub[k, r, c]),
+                               False))
     if seed_pose is not None and cfg.seed_radius_m > 0:
         # the coarse pose's own basin always reaches the last level: coarse levels can
         # prefer a sliding mode along a curved road that only the finest level rejects
@@ -322,6 +335,8 @@ class CorrelationAligner:
         #: minimum distance between two of those hypotheses (position and heading)
         hypothesis_spacing_m: float = 4.0
         hypothesis_spacing_deg: float = 10.0
+        #: with heading seeds, also refine the best level-0 peak of each seed's heading span
+        hypothesis_per_seed: bool = False
         #: of those, the best ones (at the previous level) refined at the last level
         final_hypotheses: int = 1
         #: a peak's neighbourhood for the second-peak ratio of the confidence
@@ -398,3 +413,21 @@ def correlation_confidence(best: float, second: float) -> float:
         return 0.0
     return float(np.clip((1.0 - max(second, 0.0) / best) / CONFIDENCE_SCALE, 0.0, 1.0))
 
+
+
+def placement_ncc(query: BEVRaster, window: MapRaster, pose: Pose2D) -> float:
+    """Masked multi-class NCC of the query at ``pose`` on the window, at the map's resolution.
+
+    The same score for any pose in any block (unweighted classes, no blur, only
+    pixels the query observed and the window holds), so answers of different
+    coarse candidates can be compared with it (``LocalizerConfig.select = "ncc"``).
+    Returns a float in [-1, 1]; -1 when the query covers no pixel of the window.
+    """
+    classes = common_classes(query, window)
+    if not classes:
+        return -1.0
+    half = 0.5 * math.hypot(*query.frame.extent_m) + 1.0
+    layers, known, frame = map_canvas(window, classes, (pose.x - half, pose.y - half,
+                                                        pose.x + half, pose.y + half),
+                                      window.frame.resolution)
+    return canvas_ncc(query, layers, frame, pose, classes, known)

@@ -20,33 +20,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import CV_FROM_CONTINUOUS, MapFrame, Pose2D, angle_diff, pixel_transform
+from ..geometry import CV_FROM_CONTINUOUS, Pose2D, angle_diff, pixel_transform
 from ..grid import SearchGrid
-from ..raster import BEVRaster, MapRaster, project_query_to_map
+from ..raster import BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
 from ._render import ecc_channels
-from ._search import common_classes, map_canvas, pose_from_transform, query_to_window_transform
+from ._search import (canvas_ncc, common_classes, map_canvas, pose_from_transform,
+                      query_to_window_transform)
 from .correlation import CONFIDENCE_THRESHOLD, CorrelationAligner
 
 __all__ = ["EccAligner", "CONFIDENCE_THRESHOLD"]
-
-
-def _placement_ncc(query: BEVRaster, layers: np.ndarray, frame: MapFrame, pose: Pose2D,
-                   classes) -> float:
-    """Masked multi-class NCC of the query placed at ``pose`` on a map canvas."""
-    q = query.with_classes(classes)
-    ql, qv = project_query_to_map(q, pose, frame, interpolation="linear")
-    m = qv
-    n = float(m.sum())
-    if n < 1:
-        return -1.0
-    a = ql[:, m]
-    b = layers[:, m]
-    a = a - a.mean(axis=1, keepdims=True)
-    b = b - b.mean(axis=1, keepdims=True)
-    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-    return float((a * b).sum() / den) if den > 0 else 0.0
 
 
 @register("aligner", "ecc")
@@ -120,8 +104,8 @@ class EccAligner:
         turn = math.degrees(abs(angle_diff(pose.yaw, seed.yaw)))
         if turn > cfg.max_rotation_deg:
             return seed, f"ECC turned {turn:.2f} deg (> max_rotation_deg {cfg.max_rotation_deg:g})"
-        s0 = _placement_ncc(query, layers, frame, seed, classes)
-        s1 = _placement_ncc(query, layers, frame, pose, classes)
+        s0 = canvas_ncc(query, layers, frame, seed, classes)
+        s1 = canvas_ncc(query, layers, frame, pose, classes)
         if s1 < s0 - cfg.max_ncc_loss:
             return seed, f"ECC lowered the NCC from {s0:.4f} to {s1:.4f}"
         return pose, "refined"
