@@ -62,9 +62,10 @@ class LidarBEVConfig:
     road_surface_sigma_m: float = 3.0
     #: smoothing of the ground surface that the road level is measured against, metres
     level_smooth_m: float = 8.0
-    #: that reference: "smooth" (Gaussian of the ground surface) or "low" (the lowest ground
-    #: within ``level_smooth_m``, lightly smoothed: follows slopes like the Gaussian, but next
-    #: to a road it stays at road level, so a curb step into raised ground is not halved)
+    #: that reference: "smooth" (Gaussian of the ground surface) or "low" (the Gaussian plus
+    #: the lowest residual to it within ``level_smooth_m``: follows slopes and crossfall like
+    #: the Gaussian, but next to raised ground it stays at road level, so a curb step into
+    #: raised ground is not halved)
     level_reference: str = "smooth"
     #: polar bins without ground returns borrow the level of returns this many azimuth bins
     #: away at the same range (rings are sampled more sparsely than the bins)
@@ -120,6 +121,8 @@ class LidarBEVConfig:
     #: ground, curbs, lane level and ring order) and averages the class evidence of the sweeps
     #: that observed each cell; "merged" runs one front end on the merged cloud
     accumulation: str = "per_sweep"
+    #: per_sweep: a sweep's evidence at range r weighs 1 / (1 + r / this), metres
+    fusion_range_m: float = 15.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,15 +184,14 @@ def _level_reference(ground: GroundModel, cfg: "LidarBEVConfig") -> GroundModel:
 
     size = 2 * int(round(cfg.level_smooth_m / ground.cell_m)) + 1
     smooth = smoothed(ground, cfg.level_smooth_m).height.astype(np.float64)
-    # only cells with their own ground returns: interpolated cells are guesses
-    own = np.where(ground.support, ground.height.astype(np.float64), np.inf)
-    low = minimum_filter(own, size=size, mode="nearest")
-    low = np.where(np.isfinite(low), low, smooth)
-    # on a slope the minimum sits lower than the ground by slope x half the window: add that
-    # offset back, averaged widely (the local bias next to raised ground is diluted, the
-    # slope's offset is kept), so heights above the reference stay near 0 on the road
-    offset = gaussian_filter(smooth - low, 2.0 * cfg.level_smooth_m / ground.cell_m, mode="nearest")
-    h = gaussian_filter(low, 1.0, mode="nearest") + offset
+    # the lowest residual to the smooth surface nearby: on a plane, a crown or a crossfall the
+    # residuals are ~0 and the reference is the smooth surface; next to raised ground (which
+    # pulls the smooth surface up) it drops back to the road. Only cells with their own
+    # ground returns: interpolated cells are guesses
+    res = np.where(ground.support, ground.height.astype(np.float64) - smooth, np.inf)
+    low = minimum_filter(res, size=size, mode="nearest")
+    low = np.where(np.isfinite(low), low, 0.0)
+    h = smooth + gaussian_filter(low, 1.0, mode="nearest")
     return GroundModel(h.astype(np.float32), ground.support, ground.cell_m, ground.origin_m, ground.plane)
 
 
@@ -613,7 +615,8 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     if cfg.accumulation not in ("per_sweep", "merged"):
         raise ValueError(f"accumulation must be 'per_sweep' or 'merged', got {cfg.accumulation!r}")
     n_sweeps = 0 if cloud.sweep is None else len(np.unique(cloud.sweep))
-    if cfg.accumulation == "per_sweep" and n_sweeps > 1 and cloud.sweep_poses is not None:
+    moved = cloud.sweep_poses is not None and (n_sweeps > 1 or not np.allclose(cloud.sweep_poses[0], np.eye(4)))
+    if cfg.accumulation == "per_sweep" and moved:
         return _per_sweep_bev(cloud, frame, cfg, classes)
     return _single_bev(cloud, frame, cfg, classes)
 
@@ -642,13 +645,15 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
                          None if cloud.ring is None else cloud.ring[sel], 0, None, org[None])
         out = _single_bev(own, frame, cfg, classes)
         M = pixel_transform(P, Pose2D.from_matrix(poses[s]), P)
-        rv = out.raster.valid
-        lay = warp_layers(out.raster.layers * rv, M, frame.shape, interpolation="nearest")
-        val = warp_layers(rv.astype(np.float32), M, frame.shape, interpolation="nearest")
+        # near returns are denser and their labels more reliable: weight by range
+        c = frame.pixel_centers_ego()
+        w = out.raster.valid / (1.0 + np.hypot(c[..., 0] - org[0], c[..., 1] - org[1]) / cfg.fusion_range_m)
+        lay = warp_layers(out.raster.layers * w, M, frame.shape, interpolation="nearest")
+        val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
         acc, cnt = (lay, val) if acc is None else (acc + lay, cnt + val)
         if s == current or base is None:
             base = out
-    raster = BEVRaster((acc / np.maximum(cnt, 1.0)).astype(np.float32), tuple(classes), frame, cnt > 0)
+    raster = BEVRaster((acc / np.maximum(cnt, 1e-6)).astype(np.float32), tuple(classes), frame, cnt > 0)
     return LidarBEV(raster, base.stats, base.ground, base.obstacle, base.curb, base.markings, len(cloud))
 
 
