@@ -218,3 +218,30 @@ def test_occupancy_ignores_single_floating_returns():
     assert at(occ.ground, 20.1, 0.1)
     # with min_obstacle_returns=1 the single echo occupies its cell (the old behaviour)
     assert at(ground_occupancy(np.vstack([ground, drop]), FRAME, min_obstacle_returns=1).occupied, 6.1, 0.1)
+
+
+def test_walkway_is_light_achromatic_ground_beside_the_road():
+    from bevclassic.camera.segment import segment_walkway
+
+    fine = fine_frame(FRAME, 2)
+    rng = np.random.default_rng(0)
+    xy = fine.pixel_centers_ego()
+    y = xy[..., 1]
+    h, w = fine.shape
+    rgb = np.empty((h, w, 3), np.float32)
+    rgb[:] = (0.30, 0.40, 0.20)                              # grass beyond y = +-10 m
+    road = np.abs(y) <= 5.0
+    walk = (np.abs(y) > 5.0) & (np.abs(y) <= 8.0)
+    rgb[road] = (0.33, 0.33, 0.34)                           # asphalt
+    rgb[walk] = (0.62, 0.60, 0.56)                           # concrete sidewalk
+    far = (y > 14.0) & (y <= 17.0)                           # a light plaza far from the road
+    rgb[far] = (0.62, 0.60, 0.56)
+    rgb = np.clip(rgb + rng.normal(0, 0.01, rgb.shape), 0, 1).astype(np.float32)
+    valid = np.hypot(xy[..., 0], y) < 30.0
+    found = segment_walkway(rgb, valid, fine, road=road & valid)
+    truth = walk & valid
+    assert (found & truth).sum() / truth.sum() > 0.85
+    assert not np.any(found & road)
+    grass = (np.abs(y) > 8.5) & ~far & valid
+    assert (found & grass).sum() < 0.01 * grass.sum()
+    assert not np.any(found & far)  # not beside the road: not a sidewalk

@@ -86,9 +86,13 @@ def test_fused_iou_on_simulated_sample(simulated_sample):
     lidar = _iou(out.lidar, gt, "drivable_area", region)
     camera = _iou(out.camera.bev, gt, "drivable_area", region)
     fused = _iou(out.bev, gt, "drivable_area", region)
-    # measured on this sample (2026-12-13): lidar 0.82, camera 0.80, fused 0.82
+    # measured on this sample (2026-12-13 18:45): lidar 0.92, camera 0.81, fused 0.92
     assert fused > 0.7, (lidar, camera, fused)
     assert fused >= max(lidar, camera) - 0.06, (lidar, camera, fused)
+    # walkway: lidar 0.47, camera (light ground beside the road) 0.65, fused 0.55
+    walk = [_iou(b, gt, "walkway", region) for b in (out.lidar, out.camera.bev, out.bev)]
+    assert walk[1] > 0.5, walk
+    assert walk[2] >= walk[0] - 0.02, walk
     # the fused raster observes at least what each sensor observed
     assert np.all(out.bev.valid[out.lidar.valid]) and np.all(out.bev.valid[out.camera.bev.valid])
     # the lidar masked the IPM: fewer camera pixels than without occupancy

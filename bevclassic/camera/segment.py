@@ -15,6 +15,10 @@ by default) and reduces to the query canvas at the end.
 * Road surface: a colour model (median and robust spread of Lab) learnt on a seed
   (the lidar ground where given, else the ground just ahead of and behind the
   car), kept where the texture is homogeneous and connected to the seed.
+* Walkway: wide, homogeneous, nearly achromatic ground clearly lighter than the
+  road found above (concrete or paving beside dark asphalt; grass and soil are
+  chromatic), next to the road. A weak cue: it fails where sidewalks are as dark
+  as the road, and in the dark (the fusion gives it no weight at night).
 """
 from __future__ import annotations
 
@@ -28,10 +32,10 @@ from ..raster import BEVRaster
 from .ipm import IPMResult, block_reduce, ego_box_mask
 
 __all__ = ["SegmentConfig", "CameraSegmentation", "segment_markings", "classify_markings",
-           "segment_road", "segment_mosaic", "CAMERA_CLASSES"]
+           "segment_road", "segment_walkway", "segment_mosaic", "CAMERA_CLASSES"]
 
 #: classes the camera can produce evidence for
-CAMERA_CLASSES = ("drivable_area", "ped_crossing", "stop_line", "divider")
+CAMERA_CLASSES = ("drivable_area", "ped_crossing", "walkway", "stop_line", "divider")
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,11 @@ class SegmentConfig:
         this fraction of it lies within this margin of the road surface.
     marking_full_fraction : a query pixel is fully a marking when this fraction of its
         fine pixels are painted.
+    walkway : find walkways at all.
+    walkway_min_dl : a walkway is at least this much lighter (L units) than the road's median.
+    walkway_max_chroma : ... with Lab chroma below this (grass and soil are more colourful).
+    walkway_max_gap_m : ... and within this of the road (a sidewalk borders the carriageway).
+    walkway_min_area_m2 : smaller components are dropped (paint, smeared poles).
     """
 
     smooth_sigma_m: float = 0.06
@@ -100,6 +109,11 @@ class SegmentConfig:
     marking_full_fraction: float = 0.25
     marking_road_margin_m: float = 1.0
     marking_on_road_fraction: float = 0.6
+    walkway: bool = True
+    walkway_min_dl: float = 10.0
+    walkway_max_chroma: float = 12.0
+    walkway_max_gap_m: float = 3.0
+    walkway_min_area_m2: float = 4.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,7 +152,7 @@ class CameraSegmentation:
             if c not in self.masks:
                 continue
             frac = block_reduce((self.masks[c] & self.valid).astype(np.float32), f) / denom
-            if c in ("drivable_area", "ped_crossing"):
+            if c in ("drivable_area", "ped_crossing", "walkway"):
                 layers[i] = frac
             else:
                 layers[i] = np.clip(frac / marking_full_fraction, 0.0, 1.0)
@@ -371,6 +385,50 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
     return road
 
 
+def segment_walkway(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, road: np.ndarray,
+                    marking: np.ndarray | None = None, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+    """Walkway: homogeneous, nearly achromatic ground clearly lighter than the road, beside it.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) float32 in [0, 1] on ``frame``
+    valid : (H, W) bool
+    frame : EgoFrame
+    road : (H, W) bool, the road surface (:func:`segment_road`); empty -> no walkway.
+    marking : (H, W) bool, optional; paint is never walkway.
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    import cv2
+
+    res = frame.resolution
+    if road.sum() < 50:
+        return np.zeros(valid.shape, bool)
+    lab = cv2.GaussianBlur(_lab(rgb), (0, 0), max(0.3, 0.25 / res))
+    L = lab[..., 0]
+    road_l = float(np.median(L[road & valid]))
+    chroma = np.hypot(lab[..., 1], lab[..., 2])
+    win = max(3, int(round(1.0 / res)) | 1)
+    mean = cv2.blur(L, (win, win))
+    std = np.sqrt(np.maximum(cv2.blur(L * L, (win, win)) - mean * mean, 0))
+    cand = (valid & ~road & (L >= road_l + config.walkway_min_dl) & (chroma <= config.walkway_max_chroma)
+            & (std <= config.road_texture_max))
+    if marking is not None:
+        cand &= ~marking
+    cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, _disk(round(0.5 / res)))
+    near = cv2.dilate(road.astype(np.uint8), _disk(round(config.walkway_max_gap_m / res))) > 0
+    n, lab_img = cv2.connectedComponents(cand, connectivity=8)
+    if n <= 1:
+        return np.zeros(valid.shape, bool)
+    area = np.bincount(lab_img.ravel(), minlength=n)
+    touches = np.bincount(lab_img[near].ravel(), minlength=n) > 0
+    keep = (area >= config.walkway_min_area_m2 / res ** 2) & touches
+    keep[0] = False
+    return keep[lab_img]
+
+
 def segment_mosaic(ipm: IPMResult, *, seed: np.ndarray | None = None,
                    config: SegmentConfig = SegmentConfig()) -> CameraSegmentation:
     """Markings (three classes) and road surface of an IPM mosaic, on its fine canvas.
@@ -400,4 +458,6 @@ def segment_mosaic(ipm: IPMResult, *, seed: np.ndarray | None = None,
         marking = keep[lab_img]
     masks = classify_markings(marking, fine, config=config)
     masks["drivable_area"] = road
+    if config.walkway:
+        masks["walkway"] = segment_walkway(ipm.rgb, ipm.valid, fine, road=road, marking=marking, config=config)
     return CameraSegmentation(fine, masks, marking, ipm.valid, tophat, thr)

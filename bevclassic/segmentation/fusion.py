@@ -10,36 +10,52 @@ that observed the pixel::
 with the weight table ``w`` chosen by the sample's context (``day``, ``night``,
 ``rain``, ``night_rain``). A class is decided at a pixel where the summed weight
 of the sensors that observed it reaches ``min_support`` (so a distrusted sensor
-alone decides nothing); the pixel is valid where some class is decided. The lidar also helps the camera *before* fusion: its occupied
+alone decides nothing); the pixel is valid where some class is decided. With the
+default tables every camera drivable weight reaches ``min_support`` except in
+``night_rain``, so the fused validity is the *union* of what the lidar and the
+camera observed, and each class's evidence comes from the sensors trusted for it
+in that context. The lidar also helps the camera *before* fusion: its occupied
 cells (and their shadows) are removed from the IPM, and its flat ground seeds the
 camera's road colour model.
 
 Default table (why):
 
-======== ================================ ====================================
+======== ================================ =======================================
 context  lidar                            camera
-======== ================================ ====================================
-day      geometry classes 1.0; paint from markings 0.5, road 0.6 (colour leaks
-         intensity 0.5                    onto sidewalks); no walkway/carpark
-night    as day                           markings 0.2, road 0.1 (only the
-                                          headlight cone is lit; noise)
-rain     geometry 1.0; paint 0.4 (wet     markings 0.3, road 0.5 (haze, glare
-         road: damped, dropped returns)   blobs look like paint)
-======== ================================ ====================================
+======== ================================ =======================================
+day      geometry classes 1.0; paint from markings 0.5, road 0.6, walkway 0.6
+         intensity 0.5                    (colour leaks onto sidewalks and
+                                          verges); no carpark
+night    as day                           road 0.3, markings 0.3, walkway 0 (only
+                                          lit ground is observed: headlights and
+                                          street lights; noise)
+rain     geometry 1.0; paint 0.4 (wet     road 0.5, markings 0.3, walkway 0.5
+         road: damped, dropped returns)   (haze, glare blobs look like paint)
+night +  lidar as rain                    as night before tuning (road 0.1,
+rain                                      markings 0.2): the lidar alone decides
+======== ================================ =======================================
 
-The rain row was first lidar paint 0.15 / camera markings 0.5 (the textbook
-"trust lidar intensity less"); on a tuning town (seed 5, not the benchmark's)
-that made the fused divider IoU 0.09 against 0.20 for the lidar alone, because
-the simulated rain camera's glare is worse for paint than the damped lidar
-intensity; 0.4 / 0.3 gave 0.18. With ``min_support = 0.3`` the night camera
-(weights 0.1-0.2) never decides a pixel alone.
+How the entries were chosen, on a tuning town (seed 5, 30 poses x day / night /
+rain, not the benchmark's seed 3), by localization R@2m of the fused BEV (the lidar
+front end was being changed in parallel, so only variants scored on the same cached
+sensor BEVs are compared with each other):
 
-Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``, town seed 3):
-the fused road surface beats both sensors by day and in rain and equals the
-lidar at night; the thin paint classes stay weak for every source (IoU < 0.2 at
-0.5 m/px) and the fused paint is mostly a little below the lidar's.
+* rain: first lidar paint 0.15 / camera markings 0.5 (the textbook "trust lidar
+  intensity less"); that made the fused divider IoU 0.09 against 0.20 for the
+  lidar alone, because the simulated rain camera's glare is worse for paint than
+  the damped lidar intensity; 0.4 / 0.3 gave 0.18.
+* night: camera weights 0.1 / 0.2 (below ``min_support``: fused = lidar) gave
+  0.30; 0.3 / 0.3 (the camera's lit ground joins the validity) 0.37; 0.5 / 0.5,
+  0.3 / 0.6 and 0.6 / 0.3 0.33 each (n = 30: one sample is 0.033).
+* walkway: the camera's walkway (light achromatic ground beside the road, see
+  :mod:`bevclassic.camera.segment`) at weight 0.6 / 0.5 instead of 0 lifted the
+  fused R@2m 0.33 -> 0.37 over the 90 samples (1.0 / 1.0: the same).
 
-Change any entry by name, e.g. ``--set segmenter.night.camera.divider=0.5``.
+Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``, town seed 3,
+with the paired counts behind the "fused better than either" claim).
+
+Change any entry by name, e.g. ``--set segmenter.options.night.camera.divider=0.5``
+(or the bench's ``--fusion-set night.camera.divider=0.5``).
 """
 from __future__ import annotations
 
@@ -87,8 +103,8 @@ def _lidar(paint: float) -> ClassWeights:
                         carpark_area=1.0, divider=paint)
 
 
-def _camera(road: float, marks: float) -> ClassWeights:
-    return ClassWeights(drivable_area=road, ped_crossing=marks, walkway=0.0, stop_line=marks,
+def _camera(road: float, marks: float, walk: float = 0.0) -> ClassWeights:
+    return ClassWeights(drivable_area=road, ped_crossing=marks, walkway=walk, stop_line=marks,
                         carpark_area=0.0, divider=marks)
 
 
@@ -97,7 +113,7 @@ class SensorWeights:
     """The weight table of one context."""
 
     lidar: ClassWeights = field(default_factory=lambda: _lidar(0.5))
-    camera: ClassWeights = field(default_factory=lambda: _camera(0.6, 0.5))
+    camera: ClassWeights = field(default_factory=lambda: _camera(0.6, 0.5, 0.6))
 
 
 def context_name(context: dict | None) -> str:
@@ -187,9 +203,9 @@ class FusionSegmenter:
 
         day: SensorWeights = field(default_factory=SensorWeights)
         night: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.5), camera=_camera(0.1, 0.2)))
+            lidar=_lidar(0.5), camera=_camera(0.3, 0.3)))
         rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.4), camera=_camera(0.5, 0.3)))
+            lidar=_lidar(0.4), camera=_camera(0.5, 0.3, 0.5)))
         night_rain: SensorWeights = field(default_factory=lambda: SensorWeights(
             lidar=_lidar(0.4), camera=_camera(0.1, 0.2)))
         lidar: dict[str, Any] = field(default_factory=dict)
