@@ -2,7 +2,7 @@
 
 Writes ``eval/results/camera.md`` and the pictures under ``eval/camera/``.
 
-    .venv/bin/python eval/bench_camera.py [--poses 6] [--town-seed 3]
+    .venv/bin/python eval/bench_camera.py [--poses 30] [--town-seed 3] [--workers 2]
 
 Real data (nuScenes keyframe in ``$BEVCLASSIC_DATA/nuscenes-onenorth-0061``):
 lidar -> camera projection check, each camera's IPM and the blended mosaic, and the
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -36,7 +37,7 @@ from bevclassic.viz import colorize, save_rgb  # noqa: E402
 DATA = Path(os.environ.get("BEVCLASSIC_DATA", REPO.parent / "shared" / "data"))
 KEYFRAME = DATA / "nuscenes-onenorth-0061"
 PICS = REPO / "eval" / "camera"
-EVAL_CLASSES = ("drivable_area", "ped_crossing", "stop_line", "divider")
+EVAL_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
 
 
 def _small(rgb: np.ndarray, size: int) -> np.ndarray:
@@ -190,126 +191,209 @@ def real_keyframe(lines: list[str]) -> None:
 
 # --- simulated towns ------------------------------------------------------------------------
 CONTEXTS = {"day": (False, False), "night": (True, False), "rain": (False, True)}
+SOURCES = ("lidar", "camera", "fused")
+_W: dict = {}  # per worker process: the town, the segmenters and the localizer
 
 
-def _localize_all(records, town, poses, *, seed: int) -> dict:
-    """R@1m / R@2m per context and BEV source with the default localizer on each BEV."""
-    from bevclassic.grid import SearchGrid
-    from bevclassic.localizer import Localizer
-    from bevclassic.protocol import perturbed_window
-
-    loc = Localizer({"segmenter": {"name": "query"}})
-    rng = np.random.default_rng(seed + 99)
-    errors: dict = {}
-    cpu = []
-    for k, pose in enumerate(poses):
-        wb = perturbed_window(pose.xy, rng, map_bounds=town.frame.bounds)
-        window = town.map.crop(wb)
-        grid = SearchGrid(window.frame.bounds, 10)
-        index = loc.prepare(window, grid)
-        for rec in records:
-            if rec["pose"] != k:
-                continue
-            for name in ("lidar", "camera", "fused"):
-                t0 = time.process_time()
-                res = loc.localize(SensorInput(sensors={}, context={}, query=rec[name]), window, grid,
-                                   index=index)
-                cpu.append(time.process_time() - t0)
-                err = pose.distance(res.pose) if res.ok and res.pose is not None else float("inf")
-                errors.setdefault((rec["ctx"], name), []).append(err)
-    return {"errors": errors, "cpu": cpu}
-
-
-def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool) -> None:
+def _init_worker(town_seed: int, fusion_options: dict, localizer_options: dict) -> None:
     import cv2
 
-    from bevclassic.camera.simulate import simulate_cameras, write_camera_files
-    from bevclassic.lidar import simulate_sweep
-    from bevclassic.segmentation.camera import CameraSegmenter
-    from bevclassic.segmentation.fusion import FusionSegmenter
-    from bevclassic.synth import make_town, sample_drive_pose
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.registry import create
+    from bevclassic.synth import make_town
 
-    town = make_town(town_seed, size_m=500.0)
-    rng = np.random.default_rng(town_seed)
+    cv2.setNumThreads(1)  # one core per worker: timings are per core, and the pool owns the cores
+    _, loc_cfg = resolve("fast", localizer_options)
+    _W.update(town=make_town(town_seed, size_m=500.0), seed=town_seed,
+              fusion=create("segmenter", "fusion", fusion_options),
+              camera=create("segmenter", "camera", fusion_options.get("camera", {})),
+              localizer=Localizer(loc_cfg))
+
+
+def _pose_task(job: tuple) -> dict:
+    """Simulate one pose in every context, segment, score IoU and localize each BEV.
+
+    The search window is drawn once per pose (same for the three contexts and sources),
+    each context's sensors from their own seeded stream, so a rerun gives the same table.
+    """
+    from bevclassic.camera.simulate import simulate_cameras, write_camera_files
+    from bevclassic.grid import SearchGrid
+    from bevclassic.lidar import simulate_sweep
+    from bevclassic.lidar.simulate import write_sensor_files
+    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth.poses import odometry_rel_poses, trajectory_back
+
+    k, pose, frames, keep_pictures = job
+    town, seed, loc = _W["town"], _W["seed"], _W["localizer"]
     frame = EgoFrame.square(100.0, 0.5)
-    fusion = FusionSegmenter(FusionSegmenter.Config())
-    camera = CameraSegmenter(CameraSegmenter.Config())
-    pose_list = [sample_drive_pose(town, rng) for _ in range(poses)]
-    records, pics = [], {}
-    t_all = time.process_time()
+    t0 = time.process_time()
+    gt = render_query(town.map, pose, frame)
+    wb = perturbed_window(pose.xy, np.random.default_rng([seed, 99, k]), map_bounds=town.frame.bounds)
+    window = town.map.crop(wb)
+    grid = SearchGrid(window.frame.bounds, 10)
+    index = loc.prepare(window, grid)
+    out = {"k": k, "iou": {}, "err": {}, "yaw_err": {}, "cpu_loc": [], "pictures": None}
+    earlier = []
+    if frames > 1:
+        hrng = np.random.default_rng([seed, 7, k])
+        earlier = trajectory_back(town, pose, frames - 1, 5.0, hrng)
+        rel = odometry_rel_poses(pose, earlier, hrng)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        for k, pose in enumerate(pose_list):
-            gt = render_query(town.map, pose, frame)
-            for ctx, (night, rain) in CONTEXTS.items():
-                srng = np.random.default_rng(1000 * k + len(ctx))
-                cloud = simulate_sweep(town, pose, rain=rain, rng=srng)
-                sid = f"p{k}_{ctx}"
-                np.save(root / f"{sid}_lidar.npy", np.column_stack([cloud.xyz, cloud.intensity]).astype(np.float32))
-                shots = simulate_cameras(town, pose, night=night, rain=rain, rng=srng)
-                cams = write_camera_files(root, sid, shots)
-                inputs = SensorInput(sensors={"lidar": f"{sid}_lidar.npy", "lidar_format": "npy",
-                                              "T_ego_lidar": np.eye(4).tolist(), "cameras": cams},
-                                     context={"night": night, "rain": rain}, root=root)
-                out = fusion.run(inputs)
-                cam = camera.run(inputs)
-                records.append({"pose": k, "ctx": ctx, "lidar": out.lidar, "camera": cam.bev, "fused": out.bev,
-                                "gt": gt})
-                if k == 0:
-                    pics[ctx] = (shots, out, cam, gt)
-    t_sim = time.process_time() - t_all
+        for ctx, (night, rain) in CONTEXTS.items():
+            srng = np.random.default_rng([seed, k, len(ctx)])
+            cloud = simulate_sweep(town, pose, rain=rain, rng=srng)
+            history = [(simulate_sweep(town, p, rain=rain, rng=srng), rp) for p, rp in zip(earlier, rel)] \
+                if earlier else ()
+            sid = f"p{k}_{ctx}"
+            sensors = write_sensor_files(root, sid, cloud, history=history)
+            shots = simulate_cameras(town, pose, night=night, rain=rain, rng=srng)
+            sensors["cameras"] = write_camera_files(root, sid, shots)
+            inputs = SensorInput(sensors=sensors, context={"night": night, "rain": rain}, root=root)
+            fused = _W["fusion"].run(inputs)
+            cam = _W["camera"].run(inputs)
+            bevs = {"lidar": fused.lidar.with_classes(CLASSES), "camera": cam.bev, "fused": fused.bev}
+            # IoU counts on the pixels the fused BEV observed (one region for all three)
+            region = fused.bev.valid & gt.valid
+            for name, b in bevs.items():
+                for c in EVAL_CLASSES:
+                    p = (b.layer(c) >= 0.5) & b.valid
+                    g = gt.layer(c) >= 0.5
+                    out["iou"][(ctx, name, c)] = (int(np.sum(p & g & region)), int(np.sum((p | g) & region)))
+                out["iou"][(ctx, name, "observed")] = (int(b.valid.sum()), 1)
+            for name, b in bevs.items():
+                t1 = time.process_time()
+                res = loc.localize(SensorInput(sensors={}, context={}, query=b), window, grid, index=index)
+                out["cpu_loc"].append(time.process_time() - t1)
+                ok = res.ok and res.pose is not None
+                out["err"][(ctx, name)] = pose.distance(res.pose) if ok else float("inf")
+                out["yaw_err"][(ctx, name)] = (abs(math.degrees(math.remainder(res.pose.yaw - pose.yaw, 2 * math.pi)))
+                                               if ok else float("inf"))
+            if keep_pictures:
+                pics = out["pictures"] or {}
+                pics[ctx] = ([_small(s.image, 160) for s in shots],
+                             _small(_mosaic_rgb(fused.camera.ipm.rgb, fused.camera.ipm.valid), 200),
+                             [colorize(b.layers, b.classes, b.valid) for b in (cam.bev, fused.lidar, fused.bev, gt)])
+                out["pictures"] = pics
+    out["cpu_total"] = time.process_time() - t0
+    return out
+
+
+def _binom_p(wins: int, losses: int) -> float:
+    """Two-sided sign test on the discordant pairs (exact binomial, p = 0.5)."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    from scipy.stats import binomtest
+
+    return float(binomtest(wins, n, 0.5).pvalue)
+
+
+def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool, workers: int = 1,
+              frames: int = 1, fusion_options: dict | None = None,
+              localizer_options: dict | None = None) -> None:
+    import cv2
+
+    from bevclassic.registry import create
+    from bevclassic.synth import make_town, sample_drive_pose
+
+    fusion_options = fusion_options or {}
+    localizer_options = localizer_options or {}
+    town = make_town(town_seed, size_m=500.0)
+    rng = np.random.default_rng(town_seed)
+    pose_list = [sample_drive_pose(town, rng) for _ in range(poses)]
+    jobs = [(k, p, frames, k == 0) for k, p in enumerate(pose_list)]
+    t_wall = time.time()
+    if workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(workers, initializer=_init_worker,
+                                         initargs=(town_seed, fusion_options, localizer_options)) as pool:
+            results = list(pool.imap_unordered(_pose_task, jobs))
+    else:
+        _init_worker(town_seed, fusion_options, localizer_options)
+        results = [_pose_task(j) for j in jobs]
+    t_wall = time.time() - t_wall
+    results.sort(key=lambda r: r["k"])
+    n_samples = 3 * poses
+    cpu = sum(r["cpu_total"] for r in results)
+    weights = create("segmenter", "fusion", fusion_options).config
     lines += ["## Simulated town (lidar + six cameras, same poses in every context)", "",
-              f"Town seed {town_seed} (500 m, organic), {poses} drive poses x 3 contexts. IoU per class",
-              "(evidence >= 0.5), pooled over the poses (sum of intersections / sum of unions), judged",
-              "on the pixels the fused BEV observed (a sensor's unobserved pixels count as 'absent', so",
-              "the camera's 35 m range costs it recall). 'camera' is the camera-only segmenter (no",
-              "lidar masking or seed); the fused BEV uses the lidar-masked, lidar-seeded camera.", ""]
-    head = "| context | BEV | " + " | ".join(EVAL_CLASSES) + " | mean |"
-    lines += [head, "|" + "---|" * (len(EVAL_CLASSES) + 3)]
+              f"Town seed {town_seed} (500 m, organic), {poses} drive poses x 3 contexts = {n_samples} samples;",
+              f"lidar: {'one sweep' if frames == 1 else f'{frames} sweeps accumulated (5 m apart, odometry with drift)'};",
+              "cameras: the current frame. Fusion options: "
+              + (f"`{json.dumps(fusion_options)}`" if fusion_options else "defaults") + "; localizer: `fast`"
+              + (f" with `{json.dumps(localizer_options)}`" if localizer_options else "") + ".", "",
+              "Context weights used (`FusionSegmenter.Config`, trust per sensor and class; "
+              f"min_support {weights.min_support}):", "",
+              "| context | lidar drivable / walkway / carpark | lidar paint (crossing, stop, divider) "
+              "| camera drivable / walkway | camera paint |", "|---|---:|---:|---:|---:|"]
+    for ctx in ("day", "night", "rain", "night_rain"):
+        w = getattr(weights, ctx)
+        lines.append(f"| {ctx} | {w.lidar.drivable_area:g} / {w.lidar.walkway:g} / {w.lidar.carpark_area:g} "
+                     f"| {w.lidar.ped_crossing:g}, {w.lidar.stop_line:g}, {w.lidar.divider:g} "
+                     f"| {w.camera.drivable_area:g} / {w.camera.walkway:g} | {w.camera.ped_crossing:g}, "
+                     f"{w.camera.stop_line:g}, "
+                     f"{w.camera.divider:g} |")
+    lines += ["", "### Per-class IoU", "",
+              "IoU per class (evidence >= 0.5), pooled over the poses (sum of intersections / sum of",
+              "unions), judged on the pixels the fused BEV observed (a sensor's unobserved pixels count",
+              "as 'absent', so the camera's 35 m range costs it recall). 'camera' is the camera-only",
+              "segmenter (no lidar masking or seed); the fused BEV uses the lidar-masked, lidar-seeded",
+              "camera. 'observed' = mean valid pixels per sample (of 40,000).", ""]
+    head = "| context | BEV | " + " | ".join(EVAL_CLASSES) + " | mean | observed |"
+    lines += [head, "|" + "---|" * (len(EVAL_CLASSES) + 4)]
     for ctx in CONTEXTS:
-        for name in ("lidar", "camera", "fused"):
+        for name in SOURCES:
             vals = []
             for c in EVAL_CLASSES:
-                inter = union = 0
-                for r in records:
-                    if r["ctx"] != ctx:
-                        continue
-                    region = r["fused"].valid & r["gt"].valid
-                    p = (r[name].layer(c) >= 0.5) & r[name].valid
-                    g = r["gt"].layer(c) >= 0.5
-                    inter += int(np.sum(p & g & region))
-                    union += int(np.sum((p | g) & region))
+                inter = sum(r["iou"][(ctx, name, c)][0] for r in results)
+                union = sum(r["iou"][(ctx, name, c)][1] for r in results)
                 vals.append(inter / union if union else float("nan"))
+            obs = np.mean([r["iou"][(ctx, name, "observed")][0] for r in results])
             lines.append(f"| {ctx} | {name} | " + " | ".join(f"{v:.3f}" for v in vals)
-                         + f" | {np.nanmean(vals):.3f} |")
-    lines += ["", f"CPU time: {t_sim:.0f} s for simulation + segmentation of the {3 * poses} samples.", ""]
+                         + f" | {np.nanmean(vals):.3f} | {obs:.0f} |")
+    lines += ["", f"CPU time (process_time, summed over the workers): {cpu:.0f} s for {n_samples} samples "
+              f"({cpu / n_samples:.1f} s per sample: simulation, segmentation, 3 localizations); "
+              f"wall {t_wall:.0f} s on {workers} worker(s).", ""]
     if localize:
-        t0 = time.process_time()
-        L = _localize_all(records, town, pose_list, seed=town_seed)
         lines += ["### Localization from the raw simulated sensors", "",
-                  "Default localizer (pyramid retrieval + correlation alignment, 1 frame) on each BEV, in a",
-                  "500 m window drawn by the paper's rule (offset up to +-200 m), heading unknown. A",
-                  "declined or failed estimate is a miss.", "",
-                  "| context | BEV | n | R@1m | R@2m | R@5m |", "|---|---|---:|---:|---:|---:|"]
+                  "Each BEV localized by the `fast` localizer (pyramid retrieval + correlation alignment,",
+                  "1 frame) in a 500 m window drawn by the paper's rule (offset up to +-200 m, one window per",
+                  "pose shared by the three contexts and sources), heading unknown. A declined or failed",
+                  "estimate is a miss.", "",
+                  "| context | BEV | n | R@1m | R@2m | R@5m | R@2m & 2 deg |", "|---|---|---:|---:|---:|---:|---:|"]
+        def errs(ctx, name, table="err"):
+            return np.array([v for r in results for (c, n), v in r[table].items()
+                             if n == name and (c == ctx or ctx == "overall")])
         for ctx in list(CONTEXTS) + ["overall"]:
-            for name in ("lidar", "camera", "fused"):
-                errs = [e for (c, n), v in L["errors"].items() for e in v
-                        if n == name and (c == ctx or ctx == "overall")]
-                e = np.array(errs)
+            for name in SOURCES:
+                e, ye = errs(ctx, name), errs(ctx, name, "yaw_err")
                 lines.append(f"| {ctx} | {name} | {len(e)} | {np.mean(e <= 1):.3f} | {np.mean(e <= 2):.3f} "
-                             f"| {np.mean(e <= 5):.3f} |")
-        lines += ["", f"Localizer CPU per query: median {1e3 * np.median(L['cpu']):.0f} ms (process_time, "
-                  f"one core); whole localization part {time.process_time() - t0:.0f} s.", ""]
+                             f"| {np.mean(e <= 5):.3f} | {np.mean((e <= 2) & (ye <= 2)):.3f} |")
+        lines += ["", "Paired comparison on the same samples (within 2 m): `fused only` = fused right and the",
+                  "other BEV wrong, `other only` = the reverse; p = two-sided sign test on those discordant",
+                  "pairs (exact binomial).", "",
+                  "| context | fused vs | both right | fused only | other only | both wrong | p |",
+                  "|---|---|---:|---:|---:|---:|---:|"]
+        for ctx in list(CONTEXTS) + ["overall"]:
+            f = errs(ctx, "fused") <= 2
+            for other in ("lidar", "camera"):
+                o = errs(ctx, other) <= 2
+                w, l = int(np.sum(f & ~o)), int(np.sum(o & ~f))
+                lines.append(f"| {ctx} | {other} | {int(np.sum(f & o))} | {w} | {l} | {int(np.sum(~f & ~o))} "
+                             f"| {_binom_p(w, l):.3f} |")
+        cpu_loc = [c for r in results for c in r["cpu_loc"]]
+        lines += ["", f"Localizer CPU per query: median {1e3 * np.median(cpu_loc):.0f} ms (process_time, one core).",
+                  ""]
+    pics = results[0]["pictures"]
+    save_rgb(PICS / "sim_cameras_day_night_rain.png", np.vstack([np.hstack(p[0]) for p in pics.values()]))
     rows = []
-    for ctx, (shots, out, cam, gt) in pics.items():
-        rows.append(np.hstack([_small(s.image, 160) for s in shots]))
-    save_rgb(PICS / "sim_cameras_day_night_rain.png", np.vstack(rows))
-    rows = []
-    for ctx, (shots, out, cam, gt) in pics.items():
-        m = _small(_mosaic_rgb(out.camera.ipm.rgb, out.camera.ipm.valid), 200)
+    for ctx, (_, mosaic, panels) in pics.items():
+        m = mosaic.copy()
         cv2.putText(m, ctx, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1)
-        rows.append(np.hstack([m] + [colorize(b.layers, b.classes, b.valid)
-                                     for b in (cam.bev, out.lidar, out.bev, gt)]))
+        rows.append(np.hstack([m] + panels))
     save_rgb(PICS / "sim_mosaic_camera_lidar_fused_truth.png", np.vstack(rows))
     lines += ["Pictures: `eval/camera/sim_cameras_day_night_rain.png` (the six cameras per context),",
               "`eval/camera/sim_mosaic_camera_lidar_fused_truth.png` (lidar-masked mosaic | camera only |",
@@ -318,10 +402,16 @@ def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool) -
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--poses", type=int, default=6)
+    ap.add_argument("--poses", type=int, default=30, help="drive poses (each in day, night and rain)")
     ap.add_argument("--town-seed", type=int, default=3)
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--no-localize", action="store_true", help="skip the localization table")
+    ap.add_argument("--workers", type=int, default=1, help="process pool size for the simulated part")
+    ap.add_argument("--frames", type=int, default=1, help="lidar sweeps accumulated per sample")
+    ap.add_argument("--fusion-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="fusion segmenter option, e.g. --fusion-set night.camera.divider=0.3")
+    ap.add_argument("--set", dest="localizer_set", action="append", default=[], metavar="KEY=VALUE",
+                    help="localizer override on top of the fast preset, e.g. --set retriever.options.peaks=20")
     ap.add_argument("--out", default=str(REPO / "eval" / "results" / "camera.md"))
     args = ap.parse_args(argv)
     cmd = "  .venv/bin/python eval/bench_camera.py " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -329,7 +419,11 @@ def main(argv=None) -> int:
              "Reproduce:", "", "```", cmd.rstrip(), "```", ""]
     real_keyframe(lines)
     if not args.skip_sim:
-        simulated(lines, poses=args.poses, town_seed=args.town_seed, localize=not args.no_localize)
+        from bevclassic.config import parse_overrides
+
+        simulated(lines, poses=args.poses, town_seed=args.town_seed, localize=not args.no_localize,
+                  workers=args.workers, frames=args.frames, fusion_options=parse_overrides(args.fusion_set),
+                  localizer_options=parse_overrides(args.localizer_set))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print("\n".join(lines))
