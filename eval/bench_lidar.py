@@ -2,7 +2,7 @@
 
 Writes ``eval/results/lidar.md`` and pictures under ``eval/lidar/``::
 
-    .venv/bin/python eval/bench_lidar.py                 # everything (~5-10 min on one core)
+    .venv/bin/python eval/bench_lidar.py                 # everything (~15-25 min on one core)
     .venv/bin/python eval/bench_lidar.py --quick         # fewer samples / windows
 
 Measured:
@@ -10,8 +10,9 @@ Measured:
 1. Simulated lidar (``bevclassic.lidar.simulate_sweep`` in synthetic towns): per-class
    IoU of the lidar BEV against the ground-truth render at the true pose, inside the
    lidar's validity mask (what the matcher uses) and over the whole 100 m square; dry
-   and rain; and localization from the raw simulated sweeps (500 m windows by the
-   paper's rule, default retriever/aligner) -> R@1m/2m/5m, heading.
+   and rain; and localization from the raw simulated sweeps, 1/2/4 accumulated (500 m
+   windows by the paper's rule, default retriever/aligner) -> R@1m/2m/5m, heading, for
+   each front-end variant of ``SIM_VARIANTS``.
 2. Argoverse 2 (2 real sweeps + HD map): drivable IoU of the lidar BEV against the map
    at the ground-truth pose, precision/recall, marking pixels on mapped
    dividers/crossings; localization in several perturbed 500 m windows with 1 and 2
@@ -46,6 +47,11 @@ NUS = DATA / "nuscenes-onenorth-0061"
 PIC = REPO / "eval" / "lidar"
 FRAME = EgoFrame.square(100.0, 0.5)
 EVAL_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
+#: front-end variants of the simulated localization rows (label -> LidarBEVConfig options)
+SIM_VARIANTS = {"default": {}, "low reference + walls": {"level_reference": "low", "walls_valid": True}}
+#: front-end variants of the Argoverse 2 rows (label suffix -> LidarBEVConfig options)
+AV2_VARIANTS = {"": None, ", wide mask": {"walls_valid": True, "raised_known_m": 20.0},
+                ", low reference": {"level_reference": "low"}}
 #: the Argoverse 2 map has no walkway, stop-line or carpark layer: the query's are not compared
 AV2_MAP_CLASSES = ("drivable_area", "ped_crossing", "divider")
 
@@ -184,6 +190,88 @@ def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 
 
 
 # --------------------------------------------------------------------------------------
+def bench_sim_localization(n: int, *, seeds=(11, 12, 13, 14), rng_seed: int = 0, frames=(1, 2, 4),
+                           step_m: float = 5.0, conditions=(False, True), variants=None,
+                           sim_config=None, diagnostics: bool = True):
+    """R@1m/2m/5m of raw simulated sweeps, 1/2/4 accumulated, for each front-end variant.
+
+    Every sample draws a pose, its 500 m window (paper rule) and the ``max(frames) - 1``
+    earlier poses along the road (``trajectory_back``, ``step_m`` apart) once; each
+    condition simulates its sweeps once, and every (variant, frame count) localizes the
+    same poses in the same windows (paired comparison). ``variants``: label -> options of
+    :class:`~bevclassic.lidar.LidarBEVConfig`. ``diagnostics`` adds, for the first variant
+    in dry conditions, the ground-truth layers inside that BEV's validity mask.
+    """
+    from bevclassic.config import from_mapping
+    from bevclassic.lidar import LidarBEVConfig, accumulate, lidar_bev, simulate_sweep
+    from bevclassic.localizer import Localizer
+    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth import make_town
+    from bevclassic.synth.poses import sample_drive_pose, trajectory_back
+
+    variants = variants or {"default": {}}
+    cfgs = {k: from_mapping(LidarBEVConfig, v) for k, v in variants.items()}
+    first = next(iter(variants))
+    loc = Localizer({})
+    rng = np.random.default_rng(rng_seed)
+    draws = []
+    per_town = int(math.ceil(n / len(seeds)))
+    for seed in seeds:
+        town = make_town(seed, size_m=1000.0)
+        for _ in range(per_town):
+            if len(draws) >= n:
+                break
+            pose = sample_drive_pose(town, rng)
+            window = perturbed_window(pose.xy, rng, map_bounds=town.map.frame.bounds)
+            hist = trajectory_back(town, pose, max(frames) - 1, step_m, rng) if max(frames) > 1 else []
+            draws.append((seed, pose, window, hist[::-1]))  # newest first
+    towns = {}
+    errs = {}  # (condition, label, frames) -> list of (m, deg)
+    times = {}
+    for rain in conditions:
+        cond = "rain" if rain else "dry"
+        noise = np.random.default_rng(rng_seed + (2000 if rain else 1000))
+        for seed, pose, window, hist in draws:
+            town = towns.setdefault(seed, make_town(seed, size_m=1000.0))
+            clouds = [(simulate_sweep(town, pose, rain=rain, rng=noise, config=sim_config), Pose2D.identity())]
+            clouds += [(simulate_sweep(town, h, rain=rain, rng=noise, config=sim_config), pose.inverse() @ h)
+                       for h in hist]
+            crop = town.map.crop(window)
+            grid = SearchGrid(crop.frame.bounds, 10)
+            gt = render_query(town.map, pose, FRAME)
+            for label, cfg in cfgs.items():
+                for f in frames:
+                    cloud = accumulate(clouds[:f]) if f > 1 else clouds[0][0]
+                    t0 = time.process_time()
+                    bev = lidar_bev(cloud, frame=FRAME, config=cfg).raster
+                    times.setdefault((cond, label, f), []).append(time.process_time() - t0)
+                    queries = [(label, bev)]
+                    if diagnostics and not rain and label == first:
+                        queries.append(("diagnostic: truth layers in this validity mask",
+                                        _replace_layers(bev, gt, bev.classes)))
+                    for name, q in queries:
+                        res = localize_query(q.with_classes(crop.classes), crop, grid, loc)
+                        e = ((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw))))
+                             if res.ok and res.pose is not None else (math.inf, math.inf))
+                        errs.setdefault((cond, name, f), []).append(e)
+                        if name == label:
+                            errs.setdefault((cond, name, f, "valid"), []).append(float(bev.valid.mean()))
+    rows = []
+    for key, ee in errs.items():
+        if len(key) == 4:
+            continue
+        cond, name, f = key
+        e = np.array(ee)
+        cov = errs.get((cond, name, f, "valid"))
+        rows.append({"condition": cond, "variant": name, "frames": f, "n": len(e),
+                     **{f"R@{d}m": float(np.mean(e[:, 0] <= d)) for d in (1, 2, 5)},
+                     "R@2m&2deg": float(np.mean((e[:, 0] <= 2) & (e[:, 1] <= 2))),
+                     "valid": float(np.mean(cov)) if cov else float("nan"),
+                     "ms": 1000 * float(np.mean(times[(cond, name, f)])) if (cond, name, f) in times else float("nan")})
+    return rows
+
+
+# --------------------------------------------------------------------------------------
 def _av2_inputs():
     from bevclassic.stages import SensorInput
 
@@ -202,7 +290,8 @@ def _av2_inputs():
     return ts, world, inputs
 
 
-def bench_av2(n_windows: int, rng_seed: int = 1):
+def bench_av2(n_windows: int, rng_seed: int = 1, *, bev_options: dict | None = None, tag: str = "",
+              pictures: bool = True):
     from bevclassic.localizer import Localizer
     from bevclassic.protocol import perturbed_window
     from bevclassic.registry import create
@@ -213,7 +302,7 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
 
     vmap = read_vector_map(next((AV2 / "map").glob("log_map_archive_*.json")))
     ts, world, inputs = _av2_inputs()
-    seg = create("segmenter", "lidar", {})
+    seg = create("segmenter", "lidar", {"bev": bev_options} if bev_options else {})
     configs = [(f"sweep {ts[0][-9:]}", ts[0], []), (f"sweep {ts[1][-9:]}", ts[1], []),
                (f"2 sweeps (now {ts[1][-9:]})", ts[1], [ts[0]]), (f"2 sweeps (now {ts[0][-9:]})", ts[0], [ts[1]])]
     rows, loc_rows, pics = [], [], {}
@@ -238,7 +327,7 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
         on_map = int(sum((f & near).sum() for f in found.values()))
         paint = out.markings.paint
         rows.append({
-            "config": label, "points": out.n_points, "ms": ms,
+            "config": label + tag, "points": out.n_points, "ms": ms,
             "iou_valid": iv / max(uv, 1), "iou_full": ia / max(ua, 1),
             "precision": int((p & g).sum()) / max(int(p.sum()), 1),
             "recall_valid": int((p & g & v).sum()) / max(int((g & v).sum()), 1),
@@ -246,7 +335,7 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
             "mark_px": n_mark, "mark_on_map": on_map,
             "paint_px": int(paint.sum()), "paint_on_map": int((paint & near).sum()),
         })
-        if not hist or label.endswith(ts[1][-9:] + ")"):
+        if pictures and (not hist or label.endswith(ts[1][-9:] + ")")):
             pics[f"av2_{label.split()[0]}_{cur[-9:]}"] = side_by_side(
                 colorize(bev.layers, bev.classes, bev.valid), colorize(gt.layers, gt.classes, gt.valid),
                 overlay(p, g, bev.valid))
@@ -264,25 +353,29 @@ def bench_av2(n_windows: int, rng_seed: int = 1):
                 errs.append((math.inf, math.inf))
         e = np.array(errs).reshape(-1, 2)
         if label == configs[0][0] and n_windows:
-            # diagnostic: the map itself, seen through the lidar's validity mask
-            gq = only_classes(BEVRaster(gt.layers, gt.classes, gt.frame, gt.valid & bev.valid), AV2_MAP_CLASSES)
-            rng_d = np.random.default_rng(rng_seed)
-            d_err = []
-            for _ in range(n_windows):
-                b = (pose.x - 300.0, pose.y - 300.0, pose.x + 300.0, pose.y + 300.0)
-                mr = rasterize(vmap, MapFrame(perturbed_window(pose.xy, rng_d, map_bounds=b), 0.5))
-                res = localize_query(gq.with_classes(mr.classes), mr, SearchGrid(mr.frame.bounds, 10), loc)
-                d_err.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw))))
-                             if res.ok and res.pose is not None else (math.inf, math.inf))
-            d = np.array(d_err)
-            loc_rows.append({"config": "diagnostic: map at the true pose inside this sweep's validity mask",
-                             "n": len(d), "median_m": float(np.median(d[:, 0])),
-                             "median_deg": float(np.median(d[:, 1])),
-                             "ok_2m_2deg": int(np.sum((d[:, 0] <= 2) & (d[:, 1] <= 2))),
-                             "R@5m": float(np.mean(d[:, 0] <= 5))})
+            # diagnostics: the map itself, seen through the lidar's validity mask (all its
+            # classes; drivable area only, i.e. what the lidar can see without paint)
+            for what, keep in (("map at the true pose", AV2_MAP_CLASSES),
+                               ("map drivable_area only (no markings) at the true pose", ("drivable_area",))):
+                gq = only_classes(BEVRaster(gt.layers, gt.classes, gt.frame, gt.valid & bev.valid), keep)
+                rng_d = np.random.default_rng(rng_seed)
+                d_err = []
+                for _ in range(n_windows):
+                    b = (pose.x - 300.0, pose.y - 300.0, pose.x + 300.0, pose.y + 300.0)
+                    mr = rasterize(vmap, MapFrame(perturbed_window(pose.xy, rng_d, map_bounds=b), 0.5))
+                    res = localize_query(gq.with_classes(mr.classes), mr, SearchGrid(mr.frame.bounds, 10), loc)
+                    d_err.append((res.pose.distance(pose), abs(math.degrees(angle_diff(res.pose.yaw, pose.yaw))))
+                                 if res.ok and res.pose is not None else (math.inf, math.inf))
+                d = np.array(d_err)
+                loc_rows.append({"config": f"diagnostic: {what} inside this sweep's validity mask{tag}",
+                                 "n": len(d), "median_m": float(np.median(d[:, 0])),
+                                 "median_deg": float(np.median(d[:, 1])),
+                                 "ok_2m_2deg": int(np.sum((d[:, 0] <= 2) & (d[:, 1] <= 2))),
+                                 "R@5m": float(np.mean(d[:, 0] <= 5)),
+                                 "valid_m2": float(bev.valid.sum() * 0.25)})
         if not n_windows:
             continue
-        loc_rows.append({"config": label, "n": len(e), "median_m": float(np.median(e[:, 0])),
+        loc_rows.append({"config": label + tag, "n": len(e), "median_m": float(np.median(e[:, 0])),
                          "median_deg": float(np.median(e[:, 1])),
                          "ok_2m_2deg": int(np.sum((e[:, 0] <= 2) & (e[:, 1] <= 2))),
                          "R@5m": float(np.mean(e[:, 0] <= 5))})
@@ -366,7 +459,7 @@ def bench_av2_paint():
     return rows, pics
 
 
-def bench_nuscenes():
+def bench_nuscenes(bev_options: dict | None = None):
     from bevclassic.registry import create
     from bevclassic.stages import SensorInput
     from bevclassic.vector.io import read_vector_map
@@ -377,7 +470,7 @@ def bench_nuscenes():
     pose = Pose2D.from_matrix(e2g)
     sensors = {"lidar": calib["lidar"]["file"], "lidar_format": "nuscenes_bin",
                "T_ego_lidar": calib["lidar"]["lidar2ego"]}
-    seg = create("segmenter", "lidar", {})
+    seg = create("segmenter", "lidar", {"bev": bev_options} if bev_options else {})
     t0 = time.process_time()
     out = seg.build(SensorInput(sensors, {}, NUS / "sample"))
     ms = 1000 * (time.process_time() - t0)
@@ -399,6 +492,60 @@ def bench_nuscenes():
     return row, {"nuscenes_keyframe": pic}
 
 
+#: the "Reading the numbers" section (``--notes-only`` rewrites it into an existing table)
+NOTES = [
+              "The validity mask is deliberately conservative: only cells the polar march can vouch "
+              "for (road between returns on the same level, raised ground near its curb, obstacle feet) "
+              "are valid; long ambiguous gaps between sparse rings, shadows and ground after unexplained "
+              "level jumps are unknown. IoU *valid* is therefore close to the precision of the drivable "
+              "layer; IoU *full* shows how much of the 100 m square a single sweep can cover at all "
+              "(cross streets behind parked cars and corners are not observable).",
+              "Simulated localization misses the R@2m >= 0.8 goal, and 12 windows are too few to rank "
+              "front-end variants: the same code gives 0.50 dry on another 12-pose draw (the earlier "
+              "table's 0.58 was that kind of draw), and on a third draw (6 poses per town) the previous "
+              "marking rules and the current ones both give 0.08. The diagnostic rows bound what better class evidence "
+              "could give: even the ground truth inside the lidar's validity mask localizes only "
+              "0.67 here (0.83 on the other draw), so coverage (a single sweep observes 10-25 % of the "
+              "100 m square: parked cars, buildings, ~35 m of useful ground rings) is the first limit; "
+              "true markings on top of the lidar's drivable/walkway give 0.42 (vs 0.08), so markings "
+              "are the second. The 64-beam sensor doubles the observed square and the divider IoU but not yet "
+              "the recall at 2 m.",
+              "Markings in simulation: edge lines (paint along the curb) are no longer called dividers "
+              "(the map classes do not count them), a crossing needs paint >= 2.5 m wide (a dense double "
+              "centre line near the vehicle is not a crossing), and a divider segment may bridge 12 m "
+              "between rings if >= 25 % of the observed cells along it are paint: divider IoU (valid) "
+              "0.12 -> 0.24 (32 beams), 0.27 (64 beams). Stop lines (0.4 m bars) stay ~0: a 32-beam "
+              "ring crosses a bar a few metres ahead in a handful of returns at most.",
+              "Argoverse 2: lane paint is not brighter than asphalt in these sweeps. The profile table "
+              "above (ground returns by distance to the mapped painted boundaries, full 6-DoF pose, 3D "
+              "polylines) shows no bright band on SOLID_YELLOW lines (mean 5.3 on the line vs 5.0-5.9 "
+              "beside it, < 1 % of returns >= 3x their laser's median) and only a weak one on "
+              "SOLID_WHITE lines, which lie at the curb (6.5 vs 3.8; the gutter/curb face is as bright). "
+              "The derived npz intensities equal the feather's byte for byte, the float16 xyz (3 cm "
+              "steps at 32-64 m) is far below the 0.5 m cell, and the pictures `av2_intensity_*.png` "
+              "(max per-laser normalized ground intensity, 0.2 m/px, mapped painted boundaries red) "
+              "show bright returns only at the road edges, none along the centre lines or on the "
+              "crossings. Without markings the drivable corridor of a straight street in a regular "
+              "grid matches the next block (~170-180 m along the street) as well as the true one: "
+              "heading is right, position is one block off. The diagnostic row (the map itself seen "
+              "through the lidar's validity mask, markings included) localizes, so the observed "
+              "footprint is sufficient; what is missing is marking evidence, which these sweeps do "
+              "not contain.",
+              "Simulated rain drops ~25-55 % of the returns (more at range): gaps between returns grow, "
+              "so more curb transitions fall into ambiguous gaps; precision drops more than recall."
+]
+
+
+def rewrite_notes(path: Path) -> None:
+    """Replace the "Reading the numbers" section of an existing results file with ``NOTES``."""
+    text = Path(path).read_text()
+    head, sep, rest = text.partition("## Reading the numbers")
+    if not sep:
+        raise SystemExit(f"{path}: no 'Reading the numbers' section")
+    tail = rest[rest.index("Pictures ("):]
+    Path(path).write_text(head + "## Reading the numbers\n\n" + "\n".join(f"* {n}" for n in NOTES) + "\n\n" + tail)
+
+
 # --------------------------------------------------------------------------------------
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -406,9 +553,17 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(REPO / "eval" / "results" / "lidar.md"))
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--skip-loc", action="store_true", help="no localization runs")
+    ap.add_argument("--loc-samples", type=int, default=40, help="simulated localization poses per condition")
+    ap.add_argument("--frames", default="1,2,4", help="accumulated sweeps of the simulated localization rows")
+    ap.add_argument("--notes-only", action="store_true",
+                    help="only rewrite the 'Reading the numbers' section of --out (no measurements)")
     args = ap.parse_args(argv)
+    if args.notes_only:
+        rewrite_notes(Path(args.out))
+        return 0
     n_sim = 10 if args.quick else 30
-    n_loc = 0 if args.skip_loc else (4 if args.quick else 12)
+    n_loc = 0 if args.skip_loc else (4 if args.quick else args.loc_samples)
+    frames = tuple(int(f) for f in args.frames.split(","))
     n_win = 0 if args.skip_loc else (2 if args.quick else 5)
     cmd = "python eval/bench_lidar.py" + "".join(f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
     lines = ["# Lidar front end benchmark", "",
@@ -420,12 +575,12 @@ def main(argv=None) -> int:
     if not args.skip_sim:
         from bevclassic.lidar.simulate import SimLidarConfig
 
-        rows, loc_rows, p = bench_simulated(n_sim, n_loc, diagnostics=True)
+        rows, _, p = bench_simulated(n_sim, 0)
         pics.update(p)
-        r64, l64, p = bench_simulated(n_sim, n_loc, sim_config=SimLidarConfig.hdl64(), tag="64")
+        r64, _, p = bench_simulated(n_sim, 0, sim_config=SimLidarConfig.hdl64(), tag="64")
         pics.update(p)
         rows.update({f"{k}, 64 beams": v for k, v in r64.items()})
-        loc_rows.update({f"{k}, 64 beams": v for k, v in l64.items()})
+        loc_rows = bench_sim_localization(n_loc, frames=frames, variants=SIM_VARIANTS) if n_loc else []
         lines += ["## Simulated lidar in synthetic towns", "",
                   "Sensors: default 32 beams (HDL-32E like nuScenes': -30..+10 deg, 0.3 deg azimuth, ~35k "
                   "returns); *64 beams*: `SimLidarConfig.hdl64()` (HDL-64E / Argoverse 2 like: -24.9..+2 deg, "
@@ -440,20 +595,37 @@ def main(argv=None) -> int:
             lines.append(f"| {cond} | {r['_n']} | " + " | ".join(f"{r[c][0]:.2f} / {r[c][1]:.2f}" for c in EVAL_CLASSES)
                          + f" | {r['_median']:.2f} / {r['_p10']:.2f} | {r['_ms']:.0f} |")
         if n_loc:
-            lines += ["", "Localization from raw simulated sweeps (500 m windows, truth offset uniform "
-                          "+-200 m per axis, heading unknown; localizer defaults: pyramid retriever + "
-                          "correlation aligner):", "",
-                      "| condition | samples | R@1m | R@2m | R@5m | R@2m and 2 deg |", "|---|---|---|---|---|---|"]
-            for cond, r in loc_rows.items():
-                lines.append(f"| {cond} | {r['n']} | {r['R@1m']:.2f} | {r['R@2m']:.2f} | {r['R@5m']:.2f} | "
-                             f"{r['R@2m&2deg']:.2f} |")
+            lines += ["", f"Localization from raw simulated sweeps, {n_loc} poses per condition (towns 11-14, "
+                          "a different draw from the one the options were tuned on); 500 m windows, truth "
+                          "offset uniform +-200 m per axis, heading unknown; localizer defaults (pyramid "
+                          "retriever + correlation aligner). *sweeps*: the current sweep and the earlier ones "
+                          "5 m apart along the road behind it (`trajectory_back`), accumulated with their "
+                          "relative poses. Front-end variants (`LidarBEVConfig` options): "
+                          + "; ".join(f"*{k}*: `{json.dumps(v) if v else 'defaults'}`" for k, v in SIM_VARIANTS.items())
+                          + ". *observed*: mean fraction of the 100 m square in the validity mask.", "",
+                      "| condition | front end | sweeps | samples | observed | R@1m | R@2m | R@5m | R@2m and 2 deg | BEV ms |",
+                      "|---|---|---|---|---|---|---|---|---|---|"]
+            for r in sorted(loc_rows, key=lambda r: (r["condition"] != "dry", r["variant"].startswith("diag"),
+                                                     list(SIM_VARIANTS).index(r["variant"]) if r["variant"] in SIM_VARIANTS else 0,
+                                                     r["frames"])):
+                obs = f"{r['valid']:.2f}" if r["valid"] == r["valid"] else ""
+                ms = f"{r['ms']:.0f}" if r["ms"] == r["ms"] else ""
+                lines.append(f"| {r['condition']} | {r['variant']} | {r['frames']} | {r['n']} | {obs} | {r['R@1m']:.2f} | "
+                             f"{r['R@2m']:.2f} | {r['R@5m']:.2f} | {r['R@2m&2deg']:.2f} | {ms} |")
         lines.append("")
     if AV2.exists():
-        rows, loc_rows, p = bench_av2(n_win)
-        pics.update(p)
+        rows, loc_rows = [], []
+        for k, (tag, opts) in enumerate(AV2_VARIANTS.items()):
+            r_, l_, p = bench_av2(n_win, bev_options=opts, tag=tag, pictures=k == 0)
+            rows += r_
+            loc_rows += l_
+            pics.update(p)
+        note = (["Front-end variants (`LidarBEVConfig` options): "
+                 + "; ".join(f"*{t.strip(', ')}*: `{json.dumps(o)}`" for t, o in AV2_VARIANTS.items() if o) + ".", ""]
+                if len(AV2_VARIANTS) > 1 else [])
         lines += ["## Argoverse 2 (Pittsburgh, 2 real sweeps, HD map at the ground-truth pose)", "",
                   "Prototype (one RANSAC plane, fixed intensity threshold): drivable IoU 0.17, ~600 m2, "
-                  "1-2 marking pixels.", "",
+                  "1-2 marking pixels.", ""] + note + [
                   "| input | points | drivable IoU valid | IoU full | precision | recall (valid) | drivable m2 "
                   "| observed m2 | marking px (on mapped divider/crossing +-0.5 m) | paint px (on map) | ms |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -490,55 +662,20 @@ def main(argv=None) -> int:
     else:
         lines += [f"Argoverse 2 data not found at {AV2}: skipped.", ""]
     if NUS.exists():
-        r, p = bench_nuscenes()
-        pics.update(p)
         lines += ["## nuScenes keyframe (singapore-onenorth, 32-beam lidar) against the drivable-area map", "",
-                  "| points | drivable IoU valid | IoU full | precision | recall (valid) | drivable m2 | observed m2 | ms |",
-                  "|---|---|---|---|---|---|---|---|",
-                  f"| {r['points']} | {r['iou_valid']:.2f} | {r['iou_full']:.2f} | {r['precision']:.2f} | "
-                  f"{r['recall_valid']:.2f} | {r['area']:.0f} | {r['valid_area']:.0f} | {r['ms']:.0f} |", ""]
+                  "| front end | points | drivable IoU valid | IoU full | precision | recall (valid) | drivable m2 | observed m2 | ms |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for k, (tag, opts) in enumerate(AV2_VARIANTS.items()):
+            r, p = bench_nuscenes(opts)
+            if k == 0:
+                pics.update(p)
+            lines.append(f"| {tag.strip(', ') or 'default'} | {r['points']} | {r['iou_valid']:.2f} | {r['iou_full']:.2f} | "
+                         f"{r['precision']:.2f} | {r['recall_valid']:.2f} | {r['area']:.0f} | {r['valid_area']:.0f} | "
+                         f"{r['ms']:.0f} |")
+        lines.append("")
     else:
         lines += [f"nuScenes data not found at {NUS}: skipped.", ""]
-    lines += ["## Reading the numbers", "",
-              "* The validity mask is deliberately conservative: only cells the polar march can vouch "
-              "for (road between returns on the same level, raised ground near its curb, obstacle feet) "
-              "are valid; long ambiguous gaps between sparse rings, shadows and ground after unexplained "
-              "level jumps are unknown. IoU *valid* is therefore close to the precision of the drivable "
-              "layer; IoU *full* shows how much of the 100 m square a single sweep can cover at all "
-              "(cross streets behind parked cars and corners are not observable).",
-              "* Simulated localization misses the R@2m >= 0.8 goal, and 12 windows are too few to rank "
-              "front-end variants: the same code gives 0.50 dry on another 12-pose draw (the earlier "
-              "table's 0.58 was that kind of draw), and on a third draw (6 poses per town) the previous "
-              "marking rules and the current ones both give 0.08. The diagnostic rows bound what better class evidence "
-              "could give: even the ground truth inside the lidar's validity mask localizes only "
-              "0.67 here (0.83 on the other draw), so coverage (a single sweep observes 10-25 % of the "
-              "100 m square: parked cars, buildings, ~35 m of useful ground rings) is the first limit; "
-              "true markings on top of the lidar's drivable/walkway give 0.42 (vs 0.08), so markings "
-              "are the second. The 64-beam sensor doubles the observed square and the divider IoU but not yet "
-              "the recall at 2 m.",
-              "* Markings in simulation: edge lines (paint along the curb) are no longer called dividers "
-              "(the map classes do not count them), a crossing needs paint >= 2.5 m wide (a dense double "
-              "centre line near the vehicle is not a crossing), and a divider segment may bridge 12 m "
-              "between rings if >= 25 % of the observed cells along it are paint: divider IoU (valid) "
-              "0.12 -> 0.24 (32 beams), 0.27 (64 beams). Stop lines (0.4 m bars) stay ~0: a 32-beam "
-              "ring crosses a bar a few metres ahead in a handful of returns at most.",
-              "* Argoverse 2: lane paint is not brighter than asphalt in these sweeps. The profile table "
-              "above (ground returns by distance to the mapped painted boundaries, full 6-DoF pose, 3D "
-              "polylines) shows no bright band on SOLID_YELLOW lines (mean 5.3 on the line vs 5.0-5.9 "
-              "beside it, < 1 % of returns >= 3x their laser's median) and only a weak one on "
-              "SOLID_WHITE lines, which lie at the curb (6.5 vs 3.8; the gutter/curb face is as bright). "
-              "The derived npz intensities equal the feather's byte for byte, the float16 xyz (3 cm "
-              "steps at 32-64 m) is far below the 0.5 m cell, and the pictures `av2_intensity_*.png` "
-              "(max per-laser normalized ground intensity, 0.2 m/px, mapped painted boundaries red) "
-              "show bright returns only at the road edges, none along the centre lines or on the "
-              "crossings. Without markings the drivable corridor of a straight street in a regular "
-              "grid matches the next block (~170-180 m along the street) as well as the true one: "
-              "heading is right, position is one block off. The diagnostic row (the map itself seen "
-              "through the lidar's validity mask, markings included) localizes, so the observed "
-              "footprint is sufficient; what is missing is marking evidence, which these sweeps do "
-              "not contain.",
-              "* Simulated rain drops ~25-55 % of the returns (more at range): gaps between returns grow, "
-              "so more curb transitions fall into ambiguous gaps; precision drops more than recall.", ""]
+    lines += ["## Reading the numbers", ""] + [f"* {n}" for n in NOTES] + [""]
     PIC.mkdir(parents=True, exist_ok=True)
     for name, img in pics.items():
         save_rgb(PIC / f"{name}.png", img)
