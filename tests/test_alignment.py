@@ -187,6 +187,7 @@ def test_masked_ncc_matches_direct_formula():
     m = rng.random((3, 20, 22)).astype(np.float32)
     t = rng.random((2, 3, 7, 6)).astype(np.float32)
     mask = (rng.random((2, 7, 6)) > 0.3).astype(np.float32)
+    t[:, 2] = 0.25  # constant class: zero once centred
     out = masked_ncc(MapSpectrum(m, (7, 6)), t, mask)
     assert out.shape == (2, 14, 17)
     for k, i, j in [(0, 0, 0), (1, 5, 9), (1, 13, 16)]:
@@ -252,6 +253,7 @@ def test_shared_variance_ncc_matches_masked_ncc_for_one_mask():
     rng = np.random.default_rng(2)
     m = rng.random((3, 24, 21)).astype(np.float32)
     t = rng.random((3, 3, 8, 7)).astype(np.float32)
+    t[:, 1] = 0.0  # a class the query never sees: its FFTs are skipped, its map variance is not
     mask = (rng.random((8, 7)) > 0.4).astype(np.float32)
     masks = np.repeat(mask[None], 3, axis=0)
     spec = MapSpectrum(m, (8, 7))

@@ -76,13 +76,15 @@ def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> n
     # zero-pad by hand: scipy's ``s=`` padding is several times slower than a plain copy
     th, tw = spec.template_shape
     c = qz.shape[1]
-    padded = np.zeros((k, c + 1) + spec.fft_shape, np.float32)
-    padded[:, :c, :th, :tw] = qz
-    padded[:, c, :th, :tw] = masks
+    live = _live_classes(qz)
+    nl = len(live)
+    padded = np.zeros((k, nl + 1) + spec.fft_shape, np.float32)
+    padded[:, :nl, :th, :tw] = qz[:, live]
+    padded[:, nl, :th, :tw] = masks
     f = sfft.rfft2(padded, workers=1)
-    fq, fm = f[:, :c], f[:, c]
+    fq, fm = f[:, :nl], f[:, nl]
     spectra = np.empty((k, c + 2) + f.shape[2:], f.dtype)
-    spectra[:, 0] = (np.conj(fq) * spec.f_layers[None]).sum(axis=1)
+    spectra[:, 0] = (np.conj(fq) * spec.f_layers[live][None]).sum(axis=1)
     spectra[:, 1:c + 1] = np.conj(fm)[:, None] * spec.f_layers[None]
     spectra[:, c + 1] = np.conj(fm) * spec.f_sq[None]
     sums = sfft.irfft2(spectra, s=spec.fft_shape, workers=1)[:, :, :oh, :ow]
@@ -125,12 +127,22 @@ def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray):
     means = (templates * masks[:, None]).sum(axis=(2, 3)) / n_safe[:, None]
     qz = (templates - means[:, :, None, None]) * masks[:, None]
     q_energy = (qz * qz).sum(axis=(1, 2, 3))
-    padded = np.zeros((k, c) + spec.fft_shape, np.float32)
-    padded[:, :, :th, :tw] = qz
+    live = _live_classes(qz)
+    padded = np.zeros((k, len(live)) + spec.fft_shape, np.float32)
+    padded[:, :, :th, :tw] = qz[:, live]
     fq = sfft.rfft2(padded, workers=1)
-    num = sfft.irfft2((np.conj(fq) * spec.f_layers[None]).sum(axis=1), s=spec.fft_shape,
+    num = sfft.irfft2((np.conj(fq) * spec.f_layers[live][None]).sum(axis=1), s=spec.fft_shape,
                       workers=1)[:, :oh, :ow]
     return num, q_energy, n
+
+
+def _live_classes(qz: np.ndarray) -> np.ndarray:
+    """Indices of the classes with any non-zero centred query value in any template.
+
+    A class the query never observes (e.g. no stop line in view) is constant under the
+    mask, so its centred template is zero and adds nothing to the numerator: its FFTs
+    are skipped (it still counts in the map variance)."""
+    return np.flatnonzero(np.any(qz != 0, axis=(0, 2, 3)))
 
 
 def _finish(num, q_energy, n, var) -> np.ndarray:

@@ -18,11 +18,12 @@ parabolic fits.
   only the finest level rejects). Without seeds all headings are swept.
 * Unknown query pixels do not count (masked NCC, :mod:`._ncc`); the multi-class
   score is the joint NCC of the stacked (optionally weighted) classes.
-* Finer levels search +-8 m (1 m/px) and +-3 m (0.5 m/px) around each hypothesis with
-  the map variance of the NCC computed at every placement: narrower windows, or the
-  variance taken at the window centre only, lost queries whose level-0 peak had slid a
-  few metres along a road (tuning seeds 5000/5200: seeded R@1m noisy 95 -> 98 / 92 -> 96,
-  hard 52 -> 64 / 61 -> 68).
+* Finer levels search +-8 m (1 m/px and 0.5 m/px) around each hypothesis with the map
+  variance of the NCC computed at every placement: narrower windows, or the variance
+  taken at the window centre only, lost queries whose level-0 peak had slid along a road
+  (along a straight road 2 m/px and even 1 m/px are nearly flat; only dash ends and
+  walkway gaps at 0.5 m/px tell). Hypotheses that converge to one basin are merged
+  before the next level; the best two (and the seed's) reach the last level.
 * Cost: about 70-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
 
 Confidence
@@ -202,19 +203,6 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
         return None, 0.0, 0.0, debug
     # states: (yaw_deg, xy, score at the current level, level-0 score, is the seed's)
     states = [(float(yaws[k]), xy0[r, c], s0, s0, False) for k, r, c, s0 in picks]
-    if seeds and cfg.hypothesis_per_seed:
-        # one hypothesis per heading seed: on a long road the best peaks can all lie on
-        # one ridge (e.g. the 180 deg flip) and crowd out the other seed's basin
-        for sd in seeds:
-            span = _circ_diff_deg(yaws, math.degrees(sd)) <= cfg.seed_span_deg + 1e-6
-            sub = np.where(span[:, None, None], vol, -np.inf)
-            k, r, c = np.unravel_index(int(np.argmax(sub)), vol.shape)
-            if not np.isfinite(sub[k, r, c]):
-                continue
-            if not any(np.hypot(*(st[1] - xy0[r, c])) < cfg.hypothesis_spacing_m
-                       and _circ_diff_deg(st[0], yaws[k]) < cfg.hypothesis_spacing_deg for st in states):
-                states.append((float(yaws[k]), xy0[r, c], float(sub[k, r, c]), float(sub[k, r, c]),
-                               False))
     if seed_pose is not None and cfg.seed_radius_m > 0:
         # the coarse pose's own basin always reaches the last level: coarse levels can
         # prefer a sliding mode along a curved road that only the finest level rejects
@@ -239,6 +227,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     # every hypothesis goes through the intermediate levels; the best few (and the seed's)
     # through the last
     for li in range(1, len(levels)):
+        states = _merge_states(states, 0.25 * cfg.refine_radius_m[li - 1], 2.0 * steps[li - 1])
         if li == len(levels) - 1:
             ranked = sorted(states, key=lambda st: -st[2])
             states = ranked[: cfg.final_hypotheses] + [st for st in ranked[cfg.final_hypotheses:]
@@ -260,6 +249,24 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     outside = ~(near_h[:, None, None] & near_p[None])
     second = float(np.max(vol[outside])) if np.any(outside & np.isfinite(vol)) else 0.0
     return peak, max(s0, 1e-9), second, debug
+
+
+def _merge_states(states: list, radius_m: float, radius_deg: float) -> list:
+    """Merge hypotheses that have converged to one basin (best score kept, seed flag or-ed).
+
+    The next level searches ``4 * radius_m`` around each, so a merged neighbour's basin
+    is still searched; refining both would repeat the same search.
+    """
+    out: list = []
+    for st in sorted(states, key=lambda st: -st[2]):
+        for j, kept in enumerate(out):
+            if (np.hypot(*(np.asarray(st[1]) - kept[1])) <= radius_m
+                    and _circ_diff_deg(st[0], kept[0]) <= radius_deg):
+                out[j] = kept[:4] + (kept[4] or st[4],)
+                break
+        else:
+            out.append(st)
+    return out
 
 
 def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_deg: float, xy,
@@ -320,8 +327,9 @@ class CorrelationAligner:
         #: the last level whatever its rank (0 = no special treatment)
         seed_radius_m: float = 5.0
         #: +- position window of each finer level around the previous estimate, metres
-        #: (4 / 1.5 m lost along-road slides of 2-6 m whose true basin was a few metres away)
-        refine_radius_m: tuple[float, ...] = (8.0, 3.0)
+        #: (4 / 1.5 m lost along-road slides of 2-20 m whose true basin was a few metres
+        #: away; the last level's FFT costs little more for a wider window)
+        refine_radius_m: tuple[float, ...] = (8.0, 8.0)
         #: map variance of the finer levels' NCC: at every placement ("exact"); at every
         #: placement but under the mask of the sweep's central heading only ("shared": the
         #: swept headings differ by < 2 deg, half the FFTs of "exact"); or at the centre of the
@@ -335,10 +343,8 @@ class CorrelationAligner:
         #: minimum distance between two of those hypotheses (position and heading)
         hypothesis_spacing_m: float = 4.0
         hypothesis_spacing_deg: float = 10.0
-        #: with heading seeds, also refine the best level-0 peak of each seed's heading span
-        hypothesis_per_seed: bool = False
         #: of those, the best ones (at the previous level) refined at the last level
-        final_hypotheses: int = 1
+        final_hypotheses: int = 2
         #: a peak's neighbourhood for the second-peak ratio of the confidence
         exclusion_m: float = 6.0
         exclusion_deg: float = 20.0
