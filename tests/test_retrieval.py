@@ -181,6 +181,33 @@ def test_index_save_load_round_trip(name, index_cls, town, grid, indexes, tmp_pa
         np.testing.assert_array_equal(a.cell_scores, other.cell_scores)
 
 
+def test_pyramid_rerank_sharpens_the_pose(town, grid, indexes):
+    """The 1 m/px re-rank stage moves clean hypotheses closer to the truth than the 2 m stage."""
+    r_on, index = indexes["pyramid"]
+    assert r_on.config.final_places > 0  # the default re-ranks
+    r_off = PyramidRetriever(PyramidRetriever.Config(final_places=0))
+    err = {"on": [], "off": []}
+    for pose in drive_poses(town, grid, 8, seed=21):
+        q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
+        for key, r in (("on", r_on), ("off", r_off)):
+            res = r.retrieve(q, index)
+            err[key].append((res.best.pose.distance(pose), math.degrees(res.best.pose.yaw_error(pose))))
+        assert res.best.cell == grid.cell_of(pose.xy)
+    on, off = np.median(err["on"], 0), np.median(err["off"], 0)
+    assert on[0] <= 0.35 and on[1] <= 0.5, f"re-ranked median error {on[0]:.2f} m / {on[1]:.2f} deg"
+    assert on[0] < off[0], f"re-rank {on[0]:.2f} m vs 2 m stage {off[0]:.2f} m"
+
+
+def test_pyramid_index_built_for_a_smaller_search_is_refused(town, grid):
+    small = PyramidRetriever(PyramidRetriever.Config(final_places=2, final_search_m=1.0))
+    index = small.prepare(town.crop(grid.window), grid)
+    wide = PyramidRetriever(PyramidRetriever.Config(final_places=2, final_search_m=3.0,
+                                                    final_skip_margin=2.0))
+    q = render_query(town, drive_poses(town, grid, 1, seed=8)[0], EgoFrame.square(100.0, 0.5))
+    with pytest.raises(InputError, match="rebuild"):
+        wide.retrieve(q, index)
+
+
 def test_descriptor_index_round_trip(town, grid, indexes, tmp_path):
     r, index = indexes["descriptors"]
     index.save(tmp_path / "d.npz")

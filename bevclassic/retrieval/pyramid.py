@@ -18,11 +18,20 @@
    masked NCC of :mod:`~bevclassic.retrieval.correlation` over +-``fine_search_m``
    and +-``fine_span_deg`` around it, as direct sums (small matrix products: only
    a few offsets per template); sub-pixel and sub-step peaks by parabola.
+4. **Re-rank** (default 1 m/px): the best ``final_places`` distinct places of step 3
+   are searched again over +-``final_search_m`` and +-``final_span_deg`` in 1 deg
+   steps and ranked by that score. At 2 m / 2.5 deg the lattice still decides between
+   look-alike places whose scores differ by less than its own quantization, and the
+   pose it gives decides the cell near a cell boundary. When the margin after step 3
+   is already ``final_skip_margin`` or more, only the best place is re-searched (to
+   sharpen its pose).
 
 Grid cells holding a refined hypothesis get its fine score; the other cells get
 their coarse score mapped onto the fine scale by a least-squares line through the
 refined peaks and kept below the lowest refined score (they were ranked lower), so
-``cell_scores`` and ``margin`` stay comparable between cells.
+``cell_scores`` and ``margin`` stay comparable between cells. After the re-rank the
+finalists carry their final score and every other cell its fine score moved by the
+finalists' median change, again kept below the lowest finalist.
 """
 from __future__ import annotations
 
@@ -149,7 +158,7 @@ class PyramidIndex:
 
 @register("retriever", "pyramid")
 class PyramidRetriever:
-    """Coarse exhaustive matched filter -> ~15 peaks -> exact masked NCC locally (the default)."""
+    """Coarse exhaustive matched filter -> peaks -> exact masked NCC locally -> re-rank (the default)."""
 
     @dataclass
     class Config:
@@ -166,20 +175,23 @@ class PyramidRetriever:
         headings_per_peak: int = 2
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
-        max_pairs: int = 30
+        max_pairs: int = 20
         #: re-rank stage: the best ``final_places`` refined hypotheses that are distinct
         #: places (``final_separation_m`` apart or ``heading_separation_deg`` turned) are
         #: searched again at ``final_resolution`` over +-``final_search_m`` and
         #: +-``final_span_deg`` in ``final_step_deg`` steps, and ranked by that score; 0: off
-        final_places: int = 0
+        final_places: int = 4
         final_resolution: float = 1.0
-        final_span_deg: float = 4.0
+        final_span_deg: float = 2.0
         final_step_deg: float = 1.0
         final_search_m: float = 2.0
         final_separation_m: float = 8.0
-        final_edge_sigma_m: float = 1.0
-        #: the re-rank is skipped when the fine stage's margin is at least this already
-        final_skip_margin: float = 1.0
+        final_edge_sigma_m: float = 1.5
+        #: when the fine stage's margin is at least this already, only the best
+        #: ``final_places_confident`` places are searched again (0: none; it still sharpens
+        #: the pose, which decides the cell near a cell boundary)
+        final_skip_margin: float = 0.15
+        final_places_confident: int = 1
         channels: dict[str, float] = field(default_factory=default_channels)
         #: boundary softening at the fine level (sharp: it ranks the final hypotheses)
         edge_sigma_m: float = 1.5
@@ -211,8 +223,9 @@ class PyramidRetriever:
             for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")
-            if self.final_places < 0:
-                raise ValueError(f"final_places must be >= 0, got {self.final_places}")
+            for name in ("final_places", "final_places_confident"):
+                if getattr(self, name) < 0:
+                    raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -301,9 +314,11 @@ class PyramidRetriever:
         # 4. re-rank the best few distinct places at the final resolution
         if cfg.final_places > 0 and entries:
             best_cell = max(entries, key=lambda e: e[1])[0]
-            if C.margin_of(cells, best_cell) < cfg.final_skip_margin:
+            places = cfg.final_places if C.margin_of(cells, best_cell) < cfg.final_skip_margin else \
+                min(cfg.final_places, cfg.final_places_confident)
+            if places > 0:
                 cells, entries, finals = self._rerank(query, index, fine, cells, coarse_cells, weights, active,
-                                                      support, sep)
+                                                      support, sep, places=places)
                 debug["final_places"] = len(finals)
                 debug["final_hypotheses"] = finals
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
@@ -314,8 +329,9 @@ class PyramidRetriever:
             return np.array([cfg.radius_m]), np.zeros(len(self.specs), int)
         return F.support_groups(self.specs, query, radius_m=cfg.radius_m, margin_m=cfg.marking_margin_m)
 
-    def _rerank(self, query, index: PyramidIndex, fine, cells, coarse_cells, weights, active, support, sep):
-        """Search the best ``final_places`` distinct refined places again at the final resolution.
+    def _rerank(self, query, index: PyramidIndex, fine, cells, coarse_cells, weights, active, support, sep, *,
+                places: int):
+        """Search the best ``places`` distinct refined places again at the final resolution.
 
         The finalists take their final score; every other refined hypothesis is moved onto
         the final scale by the median score change of the finalists and kept below the
@@ -328,7 +344,7 @@ class PyramidRetriever:
             if all(math.hypot(h[2] - g[2], h[3] - g[3]) >= cfg.final_separation_m
                    or abs(math.remainder(h[4] - g[4], 2 * math.pi)) >= sep for g in finalists):
                 finalists.append(h)
-            if len(finalists) == cfg.final_places:
+            if len(finalists) == places:
                 break
         (qz,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.final_edge_sigma_m,
                                 resolutions=[cfg.final_resolution / cfg.supersample])
