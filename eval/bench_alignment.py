@@ -170,7 +170,7 @@ def run_task(task: dict) -> tuple[list[dict], list[dict]]:
             ranked, margin, t_coarse, entry = coarse_answer(task, level, i, window, grid, query)
             if entry is not None:
                 new_cache.append(entry)
-            cands["e2e"] = (ranked[0] if ranked else None, t_coarse, (ranked, margin))
+            cands["e2e"] = (ranked[0] if ranked else None, t_coarse, (ranked, margin, entry is None))
         done = {}
         for cond, (cand, t_coarse, coarse) in cands.items():
             for spec in sorted(aligners, key=lambda a: a != "correlation"):
@@ -213,6 +213,7 @@ def run_task(task: dict) -> tuple[list[dict], list[dict]]:
                            err_any=pose.distance(a.pose) if a.pose is not None else math.inf,
                            reason=a.reason, margin=coarse[1] if coarse else None)
                 if cond == "e2e":
+                    rec["coarse_cached"] = coarse[2]
                     rec["truth_rank"] = next((k for k, c in enumerate(coarse[0])
                                               if grid.cells_within(c.cell, true_cell, 0)), None)
                 out.append(rec)
@@ -314,9 +315,11 @@ def render(rows: dict, args, wall_s: float) -> str:
     if args.selection is not None:
         lines += [f"e2e candidate selection: the localizer's `align_candidates` with "
                   f"`{json.dumps(args.selection)}` (ms includes every aligned candidate).", ""]
-    if args.cache_used:
-        lines += [f"Coarse answers were read from the cache `{args.coarse_cache}` where present "
-                  "(coarse ms are those of the run that filled it).", ""]
+    hits = sum(1 for r in args.all_records if r.get("coarse_cached"))
+    if hits:
+        n_e2e = sum(1 for r in args.all_records if r["condition"] == "e2e")
+        lines += [f"Coarse answers of {hits} of {n_e2e} e2e records were read from the cache "
+                  f"`{args.coarse_cache}` (coarse ms are those of the run that filled it).", ""]
     carried = {k: v for k, v in args.carried.items() if k not in rows}
     if carried:
         lines += [f"Rows marked **(carried)** were NOT run now: they are copied from `{args.carry}` "
@@ -429,6 +432,7 @@ def main(argv=None) -> int:
     new_cache: list[dict] = []
 
     def write(partial: str = "") -> str:
+        args.all_records = records
         text = render(summarize(records), args, time.time() - t0)
         if partial:
             text = text.replace("\n\n", f"\n\n**Partial run: {partial}.**\n\n", 1)
