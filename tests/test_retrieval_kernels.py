@@ -5,27 +5,33 @@ import numpy as np
 import pytest
 import scipy.fft as sfft
 
-from bevclassic.retrieval._ncc import (masked_ncc, masked_ncc_local, matched_filter, matched_filter_quarter,
-                                       rspectrum)
+from bevclassic.retrieval._ncc import (fast_shape, masked_ncc, masked_ncc_local, matched_filter,
+                                       matched_filter_quarter, rspectrum)
 
 
-def test_matched_filter_quarter_equals_turned_templates():
+@pytest.mark.parametrize("padded", [False, True])
+def test_matched_filter_quarter_equals_turned_templates(padded):
     rng = np.random.default_rng(0)
     k, s = 3, 8
-    canvas = rng.standard_normal((k, 40, 55)).astype(np.float32)  # not square: both turned shapes
+    canvas = rng.standard_normal((k, 41, 53)).astype(np.float32)  # not square, prime sides: both turned shapes
     t = rng.random((2, k, s, s)).astype(np.float32)
     w = (rng.random((2, s, s)) > 0.2).astype(np.float32)
     weights, active = np.array([1.0, 0.5, 2.0]), np.array([True, True, False])
     turned_t = np.concatenate([np.rot90(t, i, axes=(-2, -1)) for i in range(4)])
     turned_w = np.concatenate([np.rot90(w, i, axes=(-2, -1)) for i in range(4)])
-    out = (40 - s + 1, 55 - s + 1)
+    out = (41 - s + 1, 53 - s + 1)
     ref = matched_filter(rspectrum(canvas, canvas.shape[1:]), turned_t * turned_w[:, None], turned_w, weights,
                          active, fft_shape=canvas.shape[1:], out_shape=out)
-    specs = []
+    specs, shapes = [], []
     for i in range(4):
         c = np.ascontiguousarray(np.rot90(canvas, -i, axes=(1, 2)))
-        specs.append(rspectrum(c, c.shape[1:]))
-    got = matched_filter_quarter(specs, canvas.shape[1:], t * w[:, None], w, weights, active, out_shape=out)
+        # zero-padded to an FFT-friendly size, as the pyramid index does, or circular at the own size
+        shapes.append(fast_shape(c.shape[1:]) if padded else c.shape[1:])
+        specs.append(rspectrum(c, shapes[-1]))
+    if padded:
+        assert shapes[0] == (45, 54) and shapes[1] == (54, 45)
+    got = matched_filter_quarter(specs, canvas.shape[1:], t * w[:, None], w, weights, active, out_shape=out,
+                                 fft_shapes=shapes)
     assert got.shape == ref.shape == (8,) + out
     np.testing.assert_allclose(got, ref, atol=1e-4 * np.abs(ref).max())
 

@@ -12,7 +12,7 @@ import numpy as np
 import scipy.fft as sfft
 
 __all__ = ["rspectrum", "template_spectrum", "masked_ncc", "masked_ncc_local", "combine", "matched_filter",
-           "matched_filter_quarter", "local_normalize"]
+           "matched_filter_quarter", "local_normalize", "fast_shape"]
 
 
 def rspectrum(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -235,20 +235,27 @@ def matched_filter(map_hat_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, 
     """
     q = _matched_templates(vals, wts, weights, active, groups)
     spec = template_spectrum(q, fft_shape)
-    total = np.einsum("rkij,kij->rij", spec, map_hat_spec)
+    total = _channel_sum(spec, map_hat_spec)
     return sfft.irfft2(total, s=fft_shape, workers=1)[:, :out_shape[0], :out_shape[1]].astype(np.float32)
+
+
+def fast_shape(shape: tuple[int, int]) -> tuple[int, int]:
+    """The smallest FFT-friendly size >= ``shape`` (a prime side is several times slower)."""
+    return tuple(sfft.next_fast_len(int(n), real=True) for n in shape)
 
 
 def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple[int, int], vals: np.ndarray,
                            wts: np.ndarray, weights: np.ndarray, active: np.ndarray, *, out_shape,
-                           groups: np.ndarray | None = None) -> np.ndarray:
+                           groups: np.ndarray | None = None,
+                           fft_shapes: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
     """:func:`matched_filter` for the templates and their 90, 180, 270 deg rotations.
 
     Correlating ``rot90(T, k)`` with the map equals correlating ``T`` with
     ``rot90(map, -k)`` and turning the result back, so only a quarter of the
     template spectra are computed. ``map_hat_specs[k]`` is the spectrum of
-    ``rot90(map, -k)`` (``k = 0..3``) at its own shape, ``map_shape`` the ``(H, W)``
-    of the unrotated map canvas (also the FFT size, as in :func:`matched_filter`).
+    ``rot90(map, -k)`` (``k = 0..3``) zero-padded to ``fft_shapes[k]`` (default: the
+    turned map's own shape, a circular correlation whose wrap-around never reaches the
+    kept offsets), ``map_shape`` the ``(H, W)`` of the unrotated map canvas.
 
     Returns
     -------
@@ -262,15 +269,25 @@ def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple
     spec = {}
     out = np.empty((4 * q.shape[0], oh, ow), np.float32)
     for k in range(4):
-        shape = (h, w) if k % 2 == 0 else (w, h)
+        turned = (h, w) if k % 2 == 0 else (w, h)
+        shape = tuple(fft_shapes[k]) if fft_shapes is not None else turned
         if shape not in spec:
             spec[shape] = template_spectrum(q, shape)
-        total = np.einsum("rkij,kij->rij", spec[shape], map_hat_specs[k])
-        full = np.rot90(sfft.irfft2(total, s=shape, workers=1), k, axes=(-2, -1))
+        total = _channel_sum(spec[shape], map_hat_specs[k])
+        full = np.rot90(sfft.irfft2(total, s=shape, workers=1)[:, :turned[0], :turned[1]], k, axes=(-2, -1))
         # turning the canvas moves the template's top-left corner to another corner
         r0 = s - 1 if k in (1, 2) else 0
         c0 = s - 1 if k in (2, 3) else 0
         out[k * q.shape[0]:(k + 1) * q.shape[0]] = full[:, r0:r0 + oh, c0:c0 + ow]
+    return out
+
+
+def _channel_sum(spec: np.ndarray, map_spec: np.ndarray) -> np.ndarray:
+    """``sum_k spec[:, k] * map_spec[k]``: (R, K, ...) x (K, ...) -> (R, ...) (a loop over the
+    few channels is about twice as fast as the equivalent ``einsum``)."""
+    out = spec[:, 0] * map_spec[0]
+    for k in range(1, spec.shape[1]):
+        out += spec[:, k] * map_spec[k]
     return out
 
 

@@ -49,8 +49,8 @@ from ..registry import register
 from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
-from ._ncc import (combine, local_normalize, masked_ncc_local, matched_filter, matched_filter_quarter,
-                   rspectrum)
+from ._ncc import (combine, fast_shape, local_normalize, masked_ncc_local, matched_filter,
+                   matched_filter_quarter, rspectrum)
 from .correlation import build_candidates, default_channels
 
 __all__ = ["PyramidRetriever", "PyramidIndex"]
@@ -125,8 +125,14 @@ class PyramidIndex:
     def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine: LocalCanvas,
               final: LocalCanvas) -> "PyramidIndex":
         turned = [np.ascontiguousarray(np.rot90(coarse, -k, axes=(1, 2))) for k in range(4)]
-        quarter = tuple(rspectrum(t, t.shape[1:]) for t in turned)
+        # zero-padded to an FFT-friendly size (a 500 m window at 4 m/px is 151 px, a prime)
+        quarter = tuple(rspectrum(t, fast_shape(t.shape[1:])) for t in turned)
         return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, final, quarter)
+
+    def coarse_fft_shapes(self) -> list[tuple[int, int]]:
+        """FFT size of each of ``coarse_spec_quarter``."""
+        h, w = self.coarse.shape[1:]
+        return [fast_shape((h, w) if k % 2 == 0 else (w, h)) for k in range(4)]
 
     def positions(self, level: str) -> C.Positions:
         if level == "coarse":
@@ -282,10 +288,11 @@ class PyramidRetriever:
         vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.coarse_resolution)
         if quarter:
             vol = matched_filter_quarter(index.coarse_spec_quarter, index.coarse.shape[1:], vals, wts, weights,
-                                         active, groups=groups, out_shape=pc.shape)
+                                         active, groups=groups, out_shape=pc.shape,
+                                         fft_shapes=index.coarse_fft_shapes())
         else:
             vol = matched_filter(index.coarse_spec, vals, wts, weights, active, groups=groups,
-                                 fft_shape=index.coarse.shape[1:], out_shape=pc.shape)
+                                 fft_shape=index.coarse_fft_shapes()[0], out_shape=pc.shape)
         surface = vol.max(0)
         coarse_cells = C.cell_pool(surface, pc)
 
