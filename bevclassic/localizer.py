@@ -78,6 +78,9 @@ class LocalizerConfig:
         Winner among the aligned candidates: the highest aligner confidence, or the
         highest masked NCC of the query at the aligned pose
         (:func:`bevclassic.alignment.correlation.placement_ncc`), comparable across blocks.
+    select_min_gain : float
+        A lower-ranked candidate replaces the first one only when its score is higher
+        by more than this (the coarse rank breaks near-ties).
     distinct_radius : int
         A candidate whose cell lies within this many rows/cols of an already aligned
         candidate is skipped (its 3x3 block was searched already); 0 aligns every one.
@@ -93,6 +96,7 @@ class LocalizerConfig:
     top_k: int = 1
     top_k_margin: float = 1.0
     select: Literal["confidence", "ncc"] = "confidence"
+    select_min_gain: float = 0.0
     distinct_radius: int = 1
     min_confidence: float = 0.0
 
@@ -101,6 +105,8 @@ class LocalizerConfig:
             raise ValueError(f"frames must be >= 1, got {self.frames}")
         if self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if not 0.0 <= self.select_min_gain <= 1.0:
+            raise ValueError(f"select_min_gain must be in [0, 1], got {self.select_min_gain}")
         if not 0.0 <= self.top_k_margin <= 1.0:
             raise ValueError(f"top_k_margin must be in [0, 1], got {self.top_k_margin}")
         if self.distinct_radius < 0:
@@ -345,7 +351,11 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
     good = [i for i, a in enumerate(aligned) if a.alignment.ok and a.alignment.pose is not None]
     if not good:
         return aligned, None
-    return aligned, max(good, key=lambda i: aligned[i].score)
+    best = max(good, key=lambda i: aligned[i].score)
+    first = good[0]
+    if aligned[best].score - aligned[first].score <= config.select_min_gain:
+        best = first
+    return aligned, best
 
 
 def _ncc_score(query: BEVRaster, window: MapRaster, alignment: Alignment) -> float:

@@ -196,10 +196,11 @@ def run_task(task: dict) -> tuple[list[dict], list[dict]]:
                     ms = seed_ms + 1000 * (time.process_time() - t)
                 elif cond == "e2e" and task["selection"] is not None:
                     t = time.process_time()
-                    a, picked = select_alignment(al, query, window, grid, coarse[0], coarse[1],
-                                                 task["selection"])
+                    a, picked, scores = select_alignment(al, query, window, grid, coarse[0],
+                                                         coarse[1], task["selection"])
                     ms = 1000 * (time.process_time() - t)
                     rec["picked_rank"] = picked
+                    rec["selection_scores"] = scores
                 else:
                     t = time.process_time()
                     a = al.align(query, window, grid, cand)
@@ -230,9 +231,10 @@ def select_alignment(aligner, query, window, grid, ranked, margin, selection: di
     cfg = LocalizerConfig.from_mapping(selection)
     r = Retrieval(tuple(ranked), np.zeros((grid.cells, grid.cells)), margin)
     aligned, chosen = align_candidates(aligner, query, window, grid, r, cfg)
+    scores = [[a.rank, a.score, a.alignment.confidence] for a in aligned]
     if chosen is None:
-        return aligned[0].alignment, 0
-    return aligned[chosen].alignment, aligned[chosen].rank
+        return aligned[0].alignment, 0, scores
+    return aligned[chosen].alignment, aligned[chosen].rank, scores
 
 
 def _auc(conf, right) -> float:

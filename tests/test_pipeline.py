@@ -365,5 +365,11 @@ def test_ncc_selection_compares_blocks_by_one_score_and_margin_gates_the_second_
     gated = Localizer(dict(TEST_CONFIG, top_k=2, select="ncc", top_k_margin=0.3)).localize(
         inputs, window, grid)
     assert [a.candidate.cell for a in gated.aligned] == [(0, 0)] and gated.pose == wrong
+    # a gain below select_min_gain does not overturn the coarse rank
+    gain = by_ncc.aligned[1].score - by_ncc.aligned[0].score
+    for min_gain, expect in ((gain + 1e-3, wrong), (gain - 1e-3, good)):
+        r = Localizer(dict(TEST_CONFIG, top_k=2, select="ncc", select_min_gain=min_gain)).localize(
+            inputs, window, grid)
+        assert len(r.aligned) == 2 and r.pose == expect
     with pytest.raises(ConfigError, match="top_k_margin"):
         Localizer(dict(TEST_CONFIG, top_k_margin=1.5))
