@@ -245,3 +245,23 @@ def test_walkway_is_light_achromatic_ground_beside_the_road():
     grass = (np.abs(y) > 8.5) & ~far & valid
     assert (found & grass).sum() < 0.01 * grass.sum()
     assert not np.any(found & far)  # not beside the road: not a sidewalk
+
+
+def test_ipm_rays_from_a_camera_are_not_dividers():
+    fine = fine_frame(FRAME, 4)
+    xy = fine.pixel_centers_ego()
+    x, y = xy[..., 0], xy[..., 1]
+    cam = np.array([[1.5, -0.5]])  # foot point of a camera
+    bearing = math.radians(-50.0)
+    along = (x - cam[0, 0]) * math.cos(bearing) + (y - cam[0, 1]) * math.sin(bearing)
+    across = -(x - cam[0, 0]) * math.sin(bearing) + (y - cam[0, 1]) * math.cos(bearing)
+    ray = (np.abs(across) <= 0.08) & (along > 6.0) & (along < 14.0)     # a glare streak
+    lane = (np.abs(y - 1.8) <= 0.08) & (x > 4.0) & (x < 16.0)            # the lane line beside the car
+    masks = classify_markings(ray | lane, fine, camera_xy=cam)
+    assert (masks["divider"] & lane).sum() > 0.9 * lane.sum()
+    assert not np.any(masks["divider"] & ray)
+    # without the camera positions both are dividers
+    assert (classify_markings(ray | lane, fine)["divider"] & ray).sum() > 0.9 * ray.sum()
+    # ... but a line along the heading through a camera's foot (the line the car straddles) stays
+    centre = (np.abs(y - cam[0, 1]) <= 0.08) & (x > 4.0) & (x < 16.0)
+    assert (classify_markings(centre, fine, camera_xy=cam)["divider"] & centre).sum() > 0.9 * centre.sum()

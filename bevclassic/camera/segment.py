@@ -70,6 +70,9 @@ class SegmentConfig:
         this fraction of it lies within this margin of the road surface.
     marking_full_fraction : a query pixel is fully a marking when this fraction of its
         fine pixels are painted.
+    radial_reject_m, radial_min_length_m : an elongated marking at least this long whose
+        axis passes this close to a camera's foot point is an IPM ray (pole, glare), not paint;
+    radial_keep_along_deg : ... unless it runs this close to the ego heading.
     walkway : find walkways at all.
     walkway_min_dl : a walkway is at least this much lighter (L units) than the road's median.
     walkway_max_chroma : ... with Lab chroma below this (grass and soil are more colourful).
@@ -109,6 +112,9 @@ class SegmentConfig:
     marking_full_fraction: float = 0.25
     marking_road_margin_m: float = 1.0
     marking_on_road_fraction: float = 0.6
+    radial_reject_m: float = 0.8
+    radial_min_length_m: float = 3.0
+    radial_keep_along_deg: float = 10.0
     walkway: bool = True
     walkway_min_dl: float = 10.0
     walkway_max_chroma: float = 12.0
@@ -228,7 +234,7 @@ def segment_markings(rgb: np.ndarray, valid: np.ndarray, resolution: float, *,
     return keep[lab_img], tophat.astype(np.float32), float(thr)
 
 
-def classify_markings(marking: np.ndarray, frame: EgoFrame, *,
+def classify_markings(marking: np.ndarray, frame: EgoFrame, *, camera_xy: np.ndarray | None = None,
                       config: SegmentConfig = SegmentConfig()) -> dict:
     """Split a marking mask into ``divider``, ``ped_crossing`` and ``stop_line`` masks.
 
@@ -236,6 +242,13 @@ def classify_markings(marking: np.ndarray, frame: EgoFrame, *,
     ----------
     marking : (H, W) bool on ``frame``
     frame : EgoFrame (forward-up; the ego heading is the canvas' up direction)
+    camera_xy : (K, 2) float, optional
+        Ego (x, y) of the cameras that made the mosaic. The IPM stretches anything
+        vertical (a pole, a glare blob on a wet lens, a bright wall edge) into a ray
+        from the point under its camera; an elongated component whose axis passes
+        within ``config.radial_reject_m`` of one of those points is dropped (the
+        ego's own lane lines run >= 1.2 m beside every camera), unless it runs within
+        ``config.radial_keep_along_deg`` of the ego heading (the line the car straddles).
 
     Returns
     -------
@@ -304,10 +317,20 @@ def classify_markings(marking: np.ndarray, frame: EgoFrame, *,
     if np.any(patch):
         crossing |= patch
         out["ped_crossing"] |= patch[lab_img]
-    stop = (~crossing & across & (length >= config.stop_min_length_m) & (length <= config.stop_max_length_m)
-            & (width >= config.stop_min_width_m))
+    radial = np.zeros(n, bool)
+    if camera_xy is not None and len(camera_xy) and config.radial_reject_m > 0:
+        feet = frame.to_pixel(np.asarray(camera_xy, float)[:, :2]) - 0.5  # pixel-index coordinates
+        d = np.stack([np.cos(angle), np.sin(angle)], -1)  # (n, 2) long axis in (u, v)
+        rel = feet[None, :, :] - cents[:, None, :]  # (n, K, 2)
+        off = np.abs(d[:, None, 0] * rel[..., 1] - d[:, None, 1] * rel[..., 0]) * res
+        # lines along the ego heading stay: a vehicle may straddle the lane line it follows
+        along = np.abs((np.degrees(angle) % 180.0) - 90.0) <= config.radial_keep_along_deg
+        radial = (off.min(axis=1) <= config.radial_reject_m) & (length >= config.radial_min_length_m) & ~along
+        radial[0] = False
+    stop = (~crossing & ~radial & across & (length >= config.stop_min_length_m)
+            & (length <= config.stop_max_length_m) & (width >= config.stop_min_width_m))
     stop[0] = False
-    divider = (~crossing & ~stop & ((length >= config.divider_min_length_m)
+    divider = (~crossing & ~stop & ~radial & ((length >= config.divider_min_length_m)
                                     & (length >= config.divider_min_elongation * width)))
     divider[0] = False
     out["stop_line"] = stop[lab_img]
@@ -456,7 +479,8 @@ def segment_mosaic(ipm: IPMResult, *, seed: np.ndarray | None = None,
         keep = on >= config.marking_on_road_fraction * np.maximum(tot, 1)
         keep[0] = False
         marking = keep[lab_img]
-    masks = classify_markings(marking, fine, config=config)
+    camera_xy = np.array([v.camera.position[:2] for v in ipm.views]) if ipm.views else None
+    masks = classify_markings(marking, fine, camera_xy=camera_xy, config=config)
     masks["drivable_area"] = road
     if config.walkway:
         masks["walkway"] = segment_walkway(ipm.rgb, ipm.valid, fine, road=road, marking=marking, config=config)
