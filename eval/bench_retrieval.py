@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -153,7 +154,10 @@ def to_markdown(rows, args, command: str, wall_s: float) -> str:
                      f"{r['ms']:.0f} ({r['ms_p90']:.0f}) | {r['index_s']:.2f} | {r['declined']:.1f} |")
     for name, (t1, t3) in PAPER.items():
         lines.append(f"| {name} | nuScenes | - | {t1} | {t3} | - | - | - | - | - | - | - |")
-    lines += ["", f"Wall time {wall_s / 60:.1f} min with {args.workers} worker(s).", ""]
+    load = getattr(args, "load", None)
+    load_txt = f" Load average (1 min) {load[0]:.1f} at the start, {load[1]:.1f} at the end, on " \
+               f"{os.cpu_count()} cores (ms/query rises with contention)." if load else ""
+    lines += ["", f"Wall time {wall_s / 60:.1f} min with {args.workers} worker(s).{load_txt}", ""]
     return "\n".join(lines)
 
 
@@ -192,6 +196,7 @@ def main(argv=None) -> int:
             jobs.append({"seed": seed, "samples": list(range(a, min(n, a + 25))), "methods": methods,
                          "levels": levels, "options": options, "style": args.style})
     t0 = time.time()
+    load0 = os.getloadavg()[0]
     records: list[dict] = []
     if args.workers > 1:
         with ProcessPoolExecutor(max_workers=min(args.workers, 2)) as ex:
@@ -201,6 +206,7 @@ def main(argv=None) -> int:
         for job in jobs:
             records.extend(run_job(job))
     wall = time.time() - t0
+    args.load = (load0, os.getloadavg()[0])
     rows = summarize(records, methods, levels)
     command = "python eval/bench_retrieval.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md = to_markdown(rows, args, command.strip(), wall)

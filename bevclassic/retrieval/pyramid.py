@@ -176,8 +176,8 @@ class PyramidRetriever:
         fine_step_deg: float = 2.5
         #: fine translation search, +- metres around each coarse peak
         fine_search_m: float = 4.0
-        peaks: int = 15
-        nms_radius_m: float = 16.0
+        peaks: int = 20
+        nms_radius_m: float = 12.0
         headings_per_peak: int = 2
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
