@@ -42,12 +42,16 @@ def test_context_tables_and_overrides():
         ["day", "night", "rain", "night_rain"]
     seg = create("segmenter", "fusion", {"night": {"camera": {"divider": 0.9}}})
     assert seg.config.night.camera.divider == 0.9
-    # the documented defaults: the camera is trusted less at night, lidar paint less in rain
+    # the documented defaults: the camera is trusted less at night and for paint in rain,
+    # lidar paint most at night (the camera is nearly blind), lidar geometry always
     d = create("segmenter", "fusion").config
     assert d.night.camera.divider < d.day.camera.divider
     assert d.night.camera.drivable_area < d.day.camera.drivable_area
-    assert d.rain.lidar.divider < d.day.lidar.divider
-    assert d.rain.lidar.drivable_area == d.day.lidar.drivable_area
+    assert d.rain.camera.divider < d.day.camera.divider
+    assert d.rain.lidar.divider <= d.day.lidar.divider < d.night.lidar.divider
+    assert d.rain.lidar.drivable_area == d.day.lidar.drivable_area == d.night.lidar.drivable_area == 1.0
+    # every camera road weight but night_rain's reaches min_support: the fused validity is the union
+    assert min(getattr(d, c).camera.drivable_area for c in ("day", "night", "rain")) >= d.min_support
     with pytest.raises(ConfigError, match="dividr"):
         create("segmenter", "fusion", {"night": {"camera": {"dividr": 0.9}}})
     with pytest.raises(ConfigError, match="divider"):

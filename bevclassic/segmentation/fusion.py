@@ -23,16 +23,16 @@ Default table (why):
 ======== ================================ =======================================
 context  lidar                            camera
 ======== ================================ =======================================
-day      geometry classes 1.0; paint from markings 0.5, road 0.6, walkway 0.6
-         intensity 0.5                    (colour leaks onto sidewalks and
-                                          verges); no carpark
-night    as day                           road 0.3, markings 0.3, walkway 0 (only
-                                          lit ground is observed: headlights and
+day      drivable, carpark 1.0; walkway   road 0.6, markings 0.5, walkway 0.6
+         0.3 and paint 0.3 (the camera    (colour leaks onto sidewalks and
+         sees both better by day)         verges); no carpark
+night    drivable, walkway, carpark 1.0;  road 0.3, markings 0.3, walkway 0 (only
+         paint 0.5                        lit ground is observed: headlights and
                                           street lights; noise)
-rain     geometry 1.0; paint 0.4 (wet     road 0.5, markings 0.3, walkway 0.5
-         road: damped, dropped returns)   (haze, glare blobs look like paint)
-night +  lidar as rain                    as night before tuning (road 0.1,
-rain                                      markings 0.2): the lidar alone decides
+rain     as day (paint 0.3: damped,       road 0.5, markings 0.3, walkway 0.5
+         dropped returns on a wet road)   (haze, glare blobs look like paint)
+night +  geometry 1.0, paint 0.4          as night before tuning (road 0.1,
+rain     (untuned)                        markings 0.2): the lidar alone decides
 ======== ================================ =======================================
 
 How the entries were chosen, on a tuning town (seed 5, 30 poses x day / night /
@@ -50,6 +50,13 @@ sensor BEVs are compared with each other):
 * walkway: the camera's walkway (light achromatic ground beside the road, see
   :mod:`bevclassic.camera.segment`) at weight 0.6 / 0.5 instead of 0 lifted the
   fused R@2m 0.33 -> 0.37 over the 90 samples (1.0 / 1.0: the same).
+* day / rain lidar walkway and paint 1.0 / 0.5 (0.4 in rain) -> 0.3: fused R@2m over
+  the 60 day + rain samples 0.42 -> 0.45 (paired 2 right-only vs 0: not significant;
+  kept because it is the design rule: camera paint and sidewalks by day, lidar
+  geometry always). The unmasked camera alone scored 0.48 there: by day the fusion
+  does not beat the camera (it wins at night, where the camera alone finds nothing).
+  Lidar paint is not trusted less in rain than by day: the rain camera's markings
+  are worse still, and below ``min_support`` the lidar-only paint would be dropped.
 
 Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``, town seed 3,
 with the paired counts behind the "fused better than either" claim).
@@ -98,8 +105,8 @@ class ClassWeights:
         return float(getattr(self, cls, 0.0))
 
 
-def _lidar(paint: float) -> ClassWeights:
-    return ClassWeights(drivable_area=1.0, ped_crossing=paint, walkway=1.0, stop_line=paint,
+def _lidar(paint: float, walk: float = 1.0) -> ClassWeights:
+    return ClassWeights(drivable_area=1.0, ped_crossing=paint, walkway=walk, stop_line=paint,
                         carpark_area=1.0, divider=paint)
 
 
@@ -112,7 +119,7 @@ def _camera(road: float, marks: float, walk: float = 0.0) -> ClassWeights:
 class SensorWeights:
     """The weight table of one context."""
 
-    lidar: ClassWeights = field(default_factory=lambda: _lidar(0.5))
+    lidar: ClassWeights = field(default_factory=lambda: _lidar(0.3, 0.3))
     camera: ClassWeights = field(default_factory=lambda: _camera(0.6, 0.5, 0.6))
 
 
@@ -205,7 +212,7 @@ class FusionSegmenter:
         night: SensorWeights = field(default_factory=lambda: SensorWeights(
             lidar=_lidar(0.5), camera=_camera(0.3, 0.3)))
         rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.4), camera=_camera(0.5, 0.3, 0.5)))
+            lidar=_lidar(0.3, 0.3), camera=_camera(0.5, 0.3, 0.5)))
         night_rain: SensorWeights = field(default_factory=lambda: SensorWeights(
             lidar=_lidar(0.4), camera=_camera(0.1, 0.2)))
         lidar: dict[str, Any] = field(default_factory=dict)
