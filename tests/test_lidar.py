@@ -200,6 +200,21 @@ def test_simulated_street_drivable_and_walkway(slope):
     assert out.obstacle.sum() > 50
 
 
+@pytest.mark.parametrize("slope", [0.0, 0.05])
+def test_low_level_reference_keeps_the_street_on_slopes(slope):
+    # the option measures road level against the smooth ground plus its lowest nearby residual;
+    # a plain minimum filter would sit slope x 9 m below a sloped road and lose its returns
+    town = _street(slope)
+    pose = Pose2D(0.0, -2.0, 0.05)
+    cloud = simulate_sweep(town, pose, rng=np.random.default_rng(0))
+    gt = render_query(town.map, pose, FRAME)
+    out = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(level_reference="low"))
+    assert _iou_valid(out.raster, gt, "drivable_area") >= 0.85
+    assert _iou_valid(out.raster, gt, "walkway") >= 0.4
+    with pytest.raises(ValueError, match="level_reference"):
+        lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(level_reference="lowest"))
+
+
 def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not():
     town = _street(edge_lines=True)
     pose = Pose2D(0.0, -2.0, 0.0)
