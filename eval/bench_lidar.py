@@ -527,8 +527,10 @@ NOTES = [
     "wide raised lot the smooth surface sits halfway up the step, so a 0.13 m curb into a lot read as "
     "0.06 m and the march filled the lot as road (the red fans off the road in the simulated overlays; "
     "on a tuning draw 76 m2 of false road per sweep on unlabelled ground). It helps the simulated rows "
-    "and AV2 (IoU valid 0.94 -> 0.96) but costs nuScenes 0.87 -> 0.72 (precision 0.80; not diagnosed "
-    "further), so it stays an option. A first version (the plain minimum of the ground, slope offset added "
+    "and AV2 (IoU valid 0.94 -> 0.96) but costs nuScenes 0.87 -> 0.72 (precision 0.80): there the lowest "
+    "surface within 8 m is not the road but ground beside it that lies lower (a verge or drain; traced "
+    "along one ray: the lane at +0.09, the carriageway beside it read +0.19..0.26 and was called raised, "
+    "ground 15-22 m out at +0.02..0.06 was called road), so it stays an option. A first version (the plain minimum of the ground, slope offset added "
     "back) lost the "
     "crossfall of the nuScenes road (the lane rose 0.13 m within 3 m of the car and was called raised).",
     "Argoverse 2: the new diagnostic row *map drivable_area only (no markings)* seen through this sweep's "
