@@ -75,7 +75,10 @@ class SegmentConfig:
     radial_keep_along_deg : ... unless it runs this close to the ego heading.
     walkway : find walkways at all.
     walkway_min_dl : a walkway is at least this much lighter (L units) than the road's median.
-    walkway_max_chroma : ... with Lab chroma below this (grass and soil are more colourful).
+    walkway_max_chroma : ... with Lab chroma below this (grass and soil are more colourful);
+    walkway_chroma_fraction, walkway_min_chroma : ... and below this fraction of the 90th
+        percentile chroma of the observed off-road ground, but never below the minimum
+        (haze greys grass too: 30 -> 13 in the simulated rain).
     walkway_max_gap_m : ... and within this of the road (a sidewalk borders the carriageway).
     walkway_min_area_m2 : smaller components are dropped (paint, smeared poles).
     """
@@ -118,6 +121,8 @@ class SegmentConfig:
     walkway: bool = True
     walkway_min_dl: float = 10.0
     walkway_max_chroma: float = 12.0
+    walkway_chroma_fraction: float = 0.4
+    walkway_min_chroma: float = 4.0
     walkway_max_gap_m: float = 3.0
     walkway_min_area_m2: float = 4.0
 
@@ -436,7 +441,13 @@ def segment_walkway(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, road
     win = max(3, int(round(1.0 / res)) | 1)
     mean = cv2.blur(L, (win, win))
     std = np.sqrt(np.maximum(cv2.blur(L * L, (win, win)) - mean * mean, 0))
-    cand = (valid & ~road & (L >= road_l + config.walkway_min_dl) & (chroma <= config.walkway_max_chroma)
+    # haze (rain, fog) scales every colour towards grey: the chroma limit follows the most
+    # colourful tenth of the off-road ground (grass), within [walkway_min_chroma, max]
+    off = valid & ~road
+    ref = float(np.percentile(chroma[off], 90)) if off.sum() >= 50 else config.walkway_max_chroma
+    max_chroma = float(np.clip(config.walkway_chroma_fraction * ref, config.walkway_min_chroma,
+                               config.walkway_max_chroma))
+    cand = (off & (L >= road_l + config.walkway_min_dl) & (chroma <= max_chroma)
             & (std <= config.road_texture_max))
     if marking is not None:
         cand &= ~marking
