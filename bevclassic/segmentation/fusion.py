@@ -43,7 +43,8 @@ sensor BEVs are compared with each other):
 * rain: first lidar paint 0.15 / camera markings 0.5 (the textbook "trust lidar
   intensity less"); that made the fused divider IoU 0.09 against 0.20 for the
   lidar alone, because the simulated rain camera's glare is worse for paint than
-  the damped lidar intensity; 0.4 / 0.3 gave 0.18.
+  the damped lidar intensity; 0.4 / 0.3 gave 0.18 (session 1; lidar paint is 0.3
+  now, see the last point).
 * night: camera weights 0.1 / 0.2 (below ``min_support``: fused = lidar) gave
   0.30; 0.3 / 0.3 (the camera's lit ground joins the validity) 0.37; 0.5 / 0.5,
   0.3 / 0.6 and 0.6 / 0.3 0.33 each (n = 30: one sample is 0.033).
