@@ -20,17 +20,21 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "wr
 
 DEFAULT_PRESET = "fast"
 
-# Every preset aligns only the top-1 cell: on the hard synthetic level, aligning the 3 best
-# distinct cells and keeping the most confident answer lost a third of the Recall@1 m hits
-# (50 samples: 36% -> 24%): the aligner's confidence is not comparable across blocks. top_k
-# stays a config value for aligners whose confidence is.
+# Candidate selection (eval/results/pipeline_topk.md). Keeping the most *confident* of several
+# aligned cells lost a third of the hard-level Recall@1 m hits (50 samples: 36% -> 24%): the
+# aligner's confidence is not comparable across blocks. ``fast`` aligns up to 3 distinct cells
+# only when the coarse margin is below 0.05 and keeps a lower-ranked one only when the query's
+# placement NCC there beats the first by more than 0.025 (held-out, 300/level: R@1m 96.3 -> 97.0
+# clean, 88.0 -> 88.3 noisy, 59.0 -> 59.0 hard; a small gain). The other presets align the top
+# cell only (not measured with this selection).
+_FAST_SELECTION = {"top_k": 3, "top_k_margin": 0.05, "select": "ncc", "select_min_gain": 0.025}
 
 PRESETS: dict[str, dict] = {
     "fast": {
         "segmenter": {"name": "query", "options": {}},
         "retriever": {"name": "pyramid", "options": {}},
         "aligner": {"name": "correlation", "options": {}},
-        "frames": 1, "top_k": 1,
+        "frames": 1, **_FAST_SELECTION,
     },
     "accurate": {
         "segmenter": {"name": "query", "options": {}},
@@ -71,7 +75,8 @@ PRESETS: dict[str, dict] = {
 }
 
 DESCRIPTIONS: dict[str, str] = {
-    "fast": "the default: coarse-to-fine pyramid retrieval + correlation alignment of the top cell",
+    "fast": "the default: coarse-to-fine pyramid retrieval + correlation alignment (a 2nd/3rd cell "
+            "only when the coarse margin is small)",
     "accurate": "exhaustive FFT retrieval (accuracy ceiling) + correlation then ECC refinement",
     "paper-orb": "the paper's classical baseline: ORB features + RANSAC in the 3x3 block",
     "paper-sift": "the paper's classical baseline: SIFT features + RANSAC in the 3x3 block",
