@@ -34,6 +34,7 @@ import argparse
 import json
 import math
 import re
+import shlex
 import sys
 import time
 from collections import defaultdict
@@ -298,7 +299,7 @@ def _pct(v) -> str:
 
 def render(rows: dict, args, wall_s: float) -> str:
     lines = ["# Fine alignment benchmark (synthetic towns, held-out seeds)", "",
-             "Reproduce with:", "", "```", "python " + " ".join(["eval/bench_alignment.py"] + args.argv),
+             "Reproduce with:", "", "```", "python " + " ".join(["eval/bench_alignment.py"] + [shlex.quote(a) for a in args.argv]),
              "```", "",
              f"Towns `make_town(seed)` (1 km, organic) with seeds {args.seed_base}+ "
              f"({'held out' if args.seed_base == SEED_BASE else 'NOT the held-out seeds: tuning'}), "
