@@ -308,7 +308,7 @@ def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool, w
     if workers > 1:
         import multiprocessing as mp
 
-        with mp.get_context("fork").Pool(workers, initializer=_init_worker,
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker,
                                          initargs=(town_seed, fusion_options, localizer_options)) as pool:
             results = list(pool.imap_unordered(_pose_task, jobs))
     else:
