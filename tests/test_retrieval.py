@@ -242,3 +242,27 @@ def test_registered_by_name():
 
     for name, cls in RETRIEVERS.items():
         assert _registry["retriever"][name].cls is cls
+
+
+def test_pyramid_wide_fine_search_reaches_a_truth_7m_from_its_seed(town, grid):
+    """A fine search seeded 7 m off the truth finds it with +-8 m, not with the default +-4 m."""
+    from bevclassic.retrieval import _features as F
+
+    r = PyramidRetriever(PyramidRetriever.Config(fine_wide_pairs=1, fine_wide_search_m=8.0))
+    index = r.prepare(town.crop(grid.window), grid)
+    cfg = r.config
+    pose = drive_poses(town, grid, 1, seed=5, inset=40.0)[0]
+    q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
+    (qf,) = F.query_pyramid(q, r.specs, edge_sigma_m=cfg.edge_sigma_m, resolutions=[cfg.fine_resolution])
+    weights = np.array([s.weight for s in r.specs])
+    active = F.channel_variance(qf) > 1e-3
+    pf = index.positions("fine")
+    seed = pf.index_of((pose.x + 7.0, pose.y - 1.0))
+    errors = {}
+    for reach in (cfg.fine_search_m, cfg.fine_wide_search_m):
+        (h,) = r._local_search(qf, index.fine, pf, [seed], [pose.yaw], weights, active, r._support(q),
+                               resolution=cfg.fine_resolution, search_m=reach, span_deg=cfg.fine_span_deg,
+                               step_deg=cfg.fine_step_deg)
+        errors[reach] = math.hypot(h[2] - pose.x, h[3] - pose.y)
+    assert errors[8.0] <= 1.0, f"+-8 m search ended {errors[8.0]:.2f} m from the truth"
+    assert errors[4.0] >= 2.5, f"+-4 m search cannot reach 7 m, ended {errors[4.0]:.2f} m away"

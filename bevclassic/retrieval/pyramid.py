@@ -176,6 +176,12 @@ class PyramidRetriever:
         fine_step_deg: float = 2.5
         #: fine translation search, +- metres around each coarse peak
         fine_search_m: float = 4.0
+        #: the best ``fine_wide_pairs`` pairs (by coarse score) are searched over
+        #: +-``fine_wide_search_m`` instead (a truth 5-8 m from its coarse peak); 0: off
+        fine_wide_pairs: int = 0
+        fine_wide_search_m: float = 8.0
+        #: centre the fine search on the coarse peak refined by parabola (sub-cell of 4 m)
+        coarse_subpixel: bool = False
         peaks: int = 20
         nms_radius_m: float = 12.0
         headings_per_peak: int = 2
@@ -223,7 +229,7 @@ class PyramidRetriever:
                 if not getattr(self, name) > 0:
                     raise ValueError(f"{name} must be positive")
             for name in ("fine_span_deg", "fine_search_m", "final_span_deg", "final_search_m",
-                         "final_separation_m"):
+                         "final_separation_m", "fine_wide_search_m", "fine_wide_pairs"):
                 if getattr(self, name) < 0:
                     raise ValueError(f"{name} must be >= 0")
             for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
@@ -246,10 +252,14 @@ class PyramidRetriever:
         disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
         # unknown map (outside the raster) is whitened to 0: it neither matches nor mismatches
         white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
-        fine = self._local_canvas(window, grid, cfg.fine_resolution, cfg.fine_search_m, cfg.edge_sigma_m)
+        fine = self._local_canvas(window, grid, cfg.fine_resolution, self._fine_reach_m(), cfg.edge_sigma_m)
         final = self._local_canvas(window, grid, cfg.final_resolution, cfg.final_search_m,
                                    cfg.final_edge_sigma_m)
         return PyramidIndex.build(grid, [s.name for s in self.specs], white, coarse.frame, coarse.pad, fine, final)
+
+    def _fine_reach_m(self) -> float:
+        cfg = self.config
+        return max(cfg.fine_search_m, cfg.fine_wide_search_m) if cfg.fine_wide_pairs > 0 else cfg.fine_search_m
 
     def _local_canvas(self, window, grid, resolution, search_m, edge_sigma_m) -> LocalCanvas:
         size = F.template_size(resolution, self.config.radius_m)
@@ -307,10 +317,13 @@ class PyramidRetriever:
 
         # 3. fine exact masked NCC around each pair
         pf = index.positions("fine")
-        centres = [pf.index_of(pc.world(i, j)) for _, i, j, _ in pairs]
-        fine = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
-                                  resolution=cfg.fine_resolution, search_m=cfg.fine_search_m,
-                                  span_deg=cfg.fine_span_deg, step_deg=cfg.fine_step_deg)
+        centres = [pf.index_of(pc.world(*self._peak_at(surface, i, j))) for _, i, j, _ in pairs]
+        wide = min(cfg.fine_wide_pairs, len(pairs))
+        fine = []
+        for sl, reach in ((slice(0, wide), cfg.fine_wide_search_m), (slice(wide, None), cfg.fine_search_m)):
+            fine += self._local_search(qf, index.fine, pf, centres[sl], [p[3] for p in pairs[sl]], weights,
+                                       active, support, resolution=cfg.fine_resolution, search_m=reach,
+                                       span_deg=cfg.fine_span_deg, step_deg=cfg.fine_step_deg)
         fine = [h for h in fine if h is not None]
         cells, entries = self._cells(fine, coarse_cells, sep, coarse_scale=True)
         debug = {"coarse_surface": surface, "coarse_cell_scores": coarse_cells,
@@ -329,6 +342,15 @@ class PyramidRetriever:
                 debug["final_places"] = len(finals)
                 debug["final_hypotheses"] = finals
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
+
+    def _peak_at(self, surface: np.ndarray, i: int, j: int) -> tuple[float, float]:
+        """Position index of a coarse peak, sub-pixel by parabola when ``coarse_subpixel``."""
+        if not self.config.coarse_subpixel:
+            return i, j
+        h, w = surface.shape
+        di = C.parabola(surface[i - 1, j], surface[i, j], surface[i + 1, j]) if 0 < i < h - 1 else 0.0
+        dj = C.parabola(surface[i, j - 1], surface[i, j], surface[i, j + 1]) if 0 < j < w - 1 else 0.0
+        return i + di, j + dj
 
     def _support(self, query: BEVRaster):
         cfg = self.config
