@@ -47,7 +47,9 @@ sensor BEVs are compared with each other):
   now, see the last point).
 * night: camera weights 0.1 / 0.2 (below ``min_support``: fused = lidar) gave
   0.30; 0.3 / 0.3 (the camera's lit ground joins the validity) 0.37; 0.5 / 0.5,
-  0.3 / 0.6 and 0.6 / 0.3 0.33 each (n = 30: one sample is 0.033).
+  0.3 / 0.6 and 0.6 / 0.3 0.33 each (n = 30: one sample is 0.033). This did not
+  transfer to the benchmark town (seed 3, n = 40): night fused 0.275 vs lidar 0.375
+  (paired 2 vs 6); 0.1 / 0.2 would make the fused night equal the lidar's.
 * walkway: the camera's walkway (light achromatic ground beside the road, see
   :mod:`bevclassic.camera.segment`) at weight 0.6 / 0.5 instead of 0 lifted the
   fused R@2m 0.33 -> 0.37 over the 90 samples (1.0 / 1.0: the same).
