@@ -31,7 +31,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..geometry import CV_FROM_CONTINUOUS, MapFrame
+from ..geometry import CV_FROM_CONTINUOUS
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
