@@ -68,11 +68,7 @@ def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> n
     """
     k = templates.shape[0]
     oh, ow = spec.out_shape
-    n = masks.reshape(k, -1).sum(axis=1)  # (K,)
-    n_safe = np.maximum(n, 1.0)
-    means = (templates * masks[:, None]).sum(axis=(2, 3)) / n_safe[:, None]
-    qz = (templates - means[:, :, None, None]) * masks[:, None]
-    q_energy = (qz * qz).sum(axis=(1, 2, 3))  # (K,)
+    qz, q_energy, n = _centred(templates, masks)
     # zero-pad by hand: scipy's ``s=`` padding is several times slower than a plain copy
     th, tw = spec.template_shape
     c = qz.shape[1]
@@ -89,13 +85,8 @@ def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> n
     spectra[:, c + 1] = np.conj(fm) * spec.f_sq[None]
     sums = sfft.irfft2(spectra, s=spec.fft_shape, workers=1)[:, :, :oh, :ow]
     num, sm, smm = sums[:, 0], sums[:, 1:c + 1], sums[:, c + 1]
-    var = smm - (sm * sm).sum(axis=1) / n_safe[:, None, None]
-    # var is a sum over n pixels of variances <= 0.25 per class; tiny = constant map
-    floor = _MIN_VAR_FRACTION * n_safe[:, None, None]
-    den = np.sqrt(np.maximum(q_energy, 1e-12))[:, None, None] * np.sqrt(np.maximum(var, floor))
-    out = np.where(var > floor, num / den, 0.0)
-    out[n < 1] = 0.0
-    return np.clip(out, -1.0, 1.0).astype(np.float32)
+    var = smm - (sm * sm).sum(axis=1) / np.maximum(n, 1.0)[:, None, None]
+    return _finish(num, q_energy, n, var)
 
 
 def parabolic_offset(left: float, mid: float, right: float) -> float:
@@ -117,16 +108,24 @@ def subpixel_peak(surface: np.ndarray, row: int, col: int) -> tuple[float, float
     return row + dr, col + dc
 
 
-def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray):
-    """(num (K, oh, ow), query energy (K,), mask sizes (K,)) of the masked NCC."""
-    k, c = templates.shape[:2]
-    oh, ow = spec.out_shape
-    th, tw = spec.template_shape
+def _centred(templates: np.ndarray, masks: np.ndarray):
+    """(qz (K, C, h, w), query energy (K,), mask sizes (K,)): the templates centred
+    on their mean under the mask, zero outside it."""
+    k = templates.shape[0]
     n = masks.reshape(k, -1).sum(axis=1)
     n_safe = np.maximum(n, 1.0)
     means = (templates * masks[:, None]).sum(axis=(2, 3)) / n_safe[:, None]
     qz = (templates - means[:, :, None, None]) * masks[:, None]
     q_energy = (qz * qz).sum(axis=(1, 2, 3))
+    return qz, q_energy, n
+
+
+def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray):
+    """(num (K, oh, ow), query energy (K,), mask sizes (K,)) of the masked NCC."""
+    k = templates.shape[0]
+    oh, ow = spec.out_shape
+    th, tw = spec.template_shape
+    qz, q_energy, n = _centred(templates, masks)
     live = _live_classes(qz)
     padded = np.zeros((k, len(live)) + spec.fft_shape, np.float32)
     padded[:, :, :th, :tw] = qz[:, live]
@@ -147,6 +146,7 @@ def _live_classes(qz: np.ndarray) -> np.ndarray:
 
 def _finish(num, q_energy, n, var) -> np.ndarray:
     """NCC from its numerator and the map variance (broadcast to num's shape)."""
+    # var is a sum over n pixels of variances <= 0.25 per class; tiny = constant map
     n_safe = np.maximum(n, 1.0)
     shape = (-1,) + (1,) * (num.ndim - 1)
     floor = _MIN_VAR_FRACTION * n_safe.reshape(shape)
