@@ -207,19 +207,18 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
         # the coarse pose's own basin always reaches the last level: coarse levels can
         # prefer a sliding mode along a curved road that only the finest level rejects
         near = np.hypot(xy0[..., 0] - seed_pose.x, xy0[..., 1] - seed_pose.y) <= cfg.seed_radius_m
-        if np.any(near & np.isfinite(vol).any(axis=0)):
-            masked = np.where(near[None], vol, -np.inf)
-            k, r, c = np.unravel_index(int(np.argmax(masked)), vol.shape)
-            if np.isfinite(masked[k, r, c]):
-                dup = [i for i, st in enumerate(states)
-                       if np.hypot(*(st[1] - xy0[r, c])) < cfg.hypothesis_spacing_m
-                       and _circ_diff_deg(st[0], yaws[k]) < cfg.hypothesis_spacing_deg]
-                if dup:
-                    st = states[dup[0]]
-                    states[dup[0]] = st[:4] + (True,)
-                else:
-                    states.append((float(yaws[k]), xy0[r, c], float(vol[k, r, c]),
-                                   float(vol[k, r, c]), True))
+        masked = np.where(near[None], vol, -np.inf)
+        k, r, c = np.unravel_index(int(np.argmax(masked)), vol.shape)
+        if np.isfinite(masked[k, r, c]):  # some placement near the seed lies in the block
+            dup = [i for i, st in enumerate(states)
+                   if np.hypot(*(st[1] - xy0[r, c])) < cfg.hypothesis_spacing_m
+                   and _circ_diff_deg(st[0], yaws[k]) < cfg.hypothesis_spacing_deg]
+            if dup:
+                st = states[dup[0]]
+                states[dup[0]] = st[:4] + (True,)
+            else:
+                states.append((float(yaws[k]), xy0[r, c], float(vol[k, r, c]),
+                               float(vol[k, r, c]), True))
     debug["level0_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
     debug["level_process_s"] = [time.process_time() - t_level]
 
