@@ -21,7 +21,7 @@ sample's ground-truth pose.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Mapping, Sequence
 
 from . import registry
@@ -346,8 +346,7 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
         aligned.append(AlignedCandidate(rank, cand, al, time.perf_counter() - ta, float(al.confidence)))
     if config.select == "ncc" and len(aligned) > 1:
         # one score for every block (only needed when there is something to compare)
-        aligned = [AlignedCandidate(a.rank, a.candidate, a.alignment, a.seconds,
-                                    _ncc_score(query, window, a.alignment)) for a in aligned]
+        aligned = [replace(a, score=_ncc_score(query, window, a.alignment)) for a in aligned]
     good = [i for i, a in enumerate(aligned) if a.alignment.ok and a.alignment.pose is not None]
     if not good:
         return aligned, None
