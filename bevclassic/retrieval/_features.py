@@ -238,7 +238,8 @@ def support_groups(specs: Sequence[ChannelSpec], query: BEVRaster, *, radius_m: 
     marking" is an absence of evidence, not evidence of absence). Channels made only
     of marking classes are therefore correlated inside the disc that holds the
     query's observed markings (their farthest pixel plus ``margin_m``); every other
-    channel over the whole ``radius_m`` disc.
+    channel over the whole ``radius_m`` disc. A negative ``margin_m`` turns this
+    off: one group, the whole disc, for every channel.
 
     Returns
     -------
@@ -246,9 +247,9 @@ def support_groups(specs: Sequence[ChannelSpec], query: BEVRaster, *, radius_m: 
     groups : (K,) int
     """
     is_mark = np.array([all(c in MARKING_CLASSES for c in s.classes) for s in specs])
+    if margin_m < 0 or not is_mark.any():
+        return np.array([radius_m]), np.zeros(len(specs), int)
     groups = is_mark.astype(int)
-    if not is_mark.any():
-        return np.array([radius_m]), groups
     marks = _union(query.layers, query.classes, MARKING_CLASSES) * query.valid
     ego = query.frame.pixel_centers_ego()
     rho = np.hypot(ego[..., 0], ego[..., 1])[marks >= 0.5]

@@ -168,11 +168,7 @@ class CorrelationRetriever:
         pos = index.positions
         yaws = C.yaw_grid(cfg.rotations)
         vol = np.empty((len(yaws),) + pos.shape, np.float32)
-        if cfg.marking_margin_m < 0:
-            radii, groups = np.array([cfg.radius_m]), np.zeros(len(self.specs), int)
-        else:
-            radii, groups = F.support_groups(self.specs, query, radius_m=cfg.radius_m,
-                                             margin_m=cfg.marking_margin_m)
+        radii, groups = F.support_groups(self.specs, query, radius_m=cfg.radius_m, margin_m=cfg.marking_margin_m)
         for k in range(0, len(yaws), cfg.rotation_chunk):
             ys = yaws[k:k + cfg.rotation_chunk]
             vals, wts = F.templates(q, ys, resolution=cfg.resolution, size=size, radius_m=cfg.radius_m)

@@ -354,8 +354,6 @@ class PyramidRetriever:
 
     def _support(self, query: BEVRaster):
         cfg = self.config
-        if cfg.marking_margin_m < 0:
-            return np.array([cfg.radius_m]), np.zeros(len(self.specs), int)
         return F.support_groups(self.specs, query, radius_m=cfg.radius_m, margin_m=cfg.marking_margin_m)
 
     def _rerank(self, query, index: PyramidIndex, fine, cells, coarse_cells, weights, active, support, sep, *,
