@@ -177,6 +177,22 @@ def _lab(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb, np.float32), cv2.COLOR_RGB2Lab)
 
 
+def _smoothed_lab(rgb: np.ndarray, res: float) -> np.ndarray:
+    """Lab of a mosaic, smoothed over ~0.25 m: the road and walkway colour models."""
+    import cv2
+
+    return cv2.GaussianBlur(_lab(rgb), (0, 0), max(0.3, 0.25 / res))
+
+
+def _texture(L: np.ndarray, res: float) -> np.ndarray:
+    """Standard deviation of ``L`` over ~1 m windows."""
+    import cv2
+
+    win = max(3, int(round(1.0 / res)) | 1)
+    mean = cv2.blur(L, (win, win))
+    return np.sqrt(np.maximum(cv2.blur(L * L, (win, win)) - mean * mean, 0))
+
+
 def _disk(d_px: int) -> np.ndarray:
     import cv2
 
@@ -344,7 +360,8 @@ def classify_markings(marking: np.ndarray, frame: EgoFrame, *, camera_xy: np.nda
 
 
 def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking: np.ndarray | None = None,
-                 seed: np.ndarray | None = None, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+                 seed: np.ndarray | None = None, config: SegmentConfig = SegmentConfig(),
+                 lab: np.ndarray | None = None) -> np.ndarray:
     """Road surface: colour-homogeneous ground connected to a seed.
 
     Parameters
@@ -356,6 +373,7 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
     seed : (H, W) bool, optional
         Known road (e.g. the lidar's flat ground). Default: boxes just ahead of and
         behind the ego vehicle (``config.road_seed_box_m``).
+    lab : (H, W, 3) float32, optional; ``rgb`` as smoothed Lab if already computed.
 
     Returns
     -------
@@ -370,8 +388,7 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
         seeds = [ego_box_mask(frame, (x0, -hw, x1, hw)), ego_box_mask(frame, (-x1, -hw, -x0, hw))]
     else:
         seeds = [seed]
-    lab = _lab(rgb)
-    lab = cv2.GaussianBlur(lab, (0, 0), max(0.3, 0.25 / res))
+    lab = _smoothed_lab(rgb, res) if lab is None else lab
     # one colour model per seed region: the road ahead may be sunlit and the one behind in shade
     close = np.zeros(valid.shape, bool)
     seed = np.zeros(valid.shape, bool)
@@ -394,10 +411,7 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
         close |= np.all(np.abs(lab - med) <= tol, axis=-1)
     if not np.any(seed):
         return np.zeros(valid.shape, bool)
-    L = lab[..., 0]
-    win = max(3, int(round(1.0 / res)) | 1)
-    mean = cv2.blur(L, (win, win))
-    std = np.sqrt(np.maximum(cv2.blur(L * L, (win, win)) - mean * mean, 0))
+    std = _texture(lab[..., 0], res)
     # paint on the road is road (it is bright, so the colour model rejects it)
     cand = ((close & (std <= config.road_texture_max)) | marking) & valid
     cand = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, _disk(round(0.5 / res)))
@@ -414,7 +428,8 @@ def segment_road(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, marking
 
 
 def segment_walkway(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, road: np.ndarray,
-                    marking: np.ndarray | None = None, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+                    marking: np.ndarray | None = None, config: SegmentConfig = SegmentConfig(),
+                    lab: np.ndarray | None = None) -> np.ndarray:
     """Walkway: homogeneous, nearly achromatic ground clearly lighter than the road, beside it.
 
     Parameters
@@ -424,6 +439,7 @@ def segment_walkway(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, road
     frame : EgoFrame
     road : (H, W) bool, the road surface (:func:`segment_road`); empty -> no walkway.
     marking : (H, W) bool, optional; paint is never walkway.
+    lab : (H, W, 3) float32, optional; ``rgb`` as smoothed Lab if already computed.
 
     Returns
     -------
@@ -434,13 +450,11 @@ def segment_walkway(rgb: np.ndarray, valid: np.ndarray, frame: EgoFrame, *, road
     res = frame.resolution
     if road.sum() < 50:
         return np.zeros(valid.shape, bool)
-    lab = cv2.GaussianBlur(_lab(rgb), (0, 0), max(0.3, 0.25 / res))
+    lab = _smoothed_lab(rgb, res) if lab is None else lab
     L = lab[..., 0]
     road_l = float(np.median(L[road & valid]))
     chroma = np.hypot(lab[..., 1], lab[..., 2])
-    win = max(3, int(round(1.0 / res)) | 1)
-    mean = cv2.blur(L, (win, win))
-    std = np.sqrt(np.maximum(cv2.blur(L * L, (win, win)) - mean * mean, 0))
+    std = _texture(L, res)
     # haze (rain, fog) scales every colour towards grey: the chroma limit follows the most
     # colourful tenth of the off-road ground (grass), within [walkway_min_chroma, max]
     off = valid & ~road
@@ -480,7 +494,8 @@ def segment_mosaic(ipm: IPMResult, *, seed: np.ndarray | None = None,
     import cv2
 
     marking, tophat, thr = segment_markings(ipm.rgb, ipm.valid, fine.resolution, config=config)
-    road = segment_road(ipm.rgb, ipm.valid, fine, marking=marking, seed=seed, config=config)
+    lab = _smoothed_lab(ipm.rgb, fine.resolution)  # shared by the road and the walkway
+    road = segment_road(ipm.rgb, ipm.valid, fine, marking=marking, seed=seed, config=config, lab=lab)
     # paint lies on the road: drop components mostly off it (curb paint, smeared poles)
     near = cv2.dilate(road.astype(np.uint8), _disk(round(config.marking_road_margin_m / fine.resolution))) > 0
     n, lab_img = cv2.connectedComponents(marking.astype(np.uint8), connectivity=8)
@@ -494,5 +509,6 @@ def segment_mosaic(ipm: IPMResult, *, seed: np.ndarray | None = None,
     masks = classify_markings(marking, fine, camera_xy=camera_xy, config=config)
     masks["drivable_area"] = road
     if config.walkway:
-        masks["walkway"] = segment_walkway(ipm.rgb, ipm.valid, fine, road=road, marking=marking, config=config)
+        masks["walkway"] = segment_walkway(ipm.rgb, ipm.valid, fine, road=road, marking=marking, config=config,
+                                           lab=lab)
     return CameraSegmentation(fine, masks, marking, ipm.valid, tophat, thr)
