@@ -75,18 +75,13 @@ def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, 
     else:
         groups = np.arange(wg.shape[1]) if groups is None else np.asarray(groups)
         w4, tw = wg[:, groups], template_spectrum(wg, fft_shape)[:, groups]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        qq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).astype(np.float32)
+    qq = _squared_values(vals, w4)
     tv = template_spectrum(vals, fft_shape)
     a = _corr(tv, map_spec, fft_shape, out_shape)
     b = _corr(tw, map_spec, fft_shape, out_shape)
     b2 = _corr(tw, map_sq_spec, fft_shape, out_shape)
     if map_valid_spec is None:
-        n = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)  # (R, 1 or K)
-        sq = vals.sum((2, 3), dtype=np.float64)  # (R, K)
-        nn = n[..., None, None].astype(np.float32)
-        sq = (sq[..., None, None]).astype(np.float32)
-        qsq = qq.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
+        nn, sq, qsq = _template_moments(vals, w4, qq)
     else:
         nn = np.maximum(_corr(tw, map_valid_spec, fft_shape, out_shape), 1e-3)
         sq = _corr(tv, map_valid_spec, fft_shape, out_shape)
@@ -127,8 +122,7 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
         w4 = np.broadcast_to(wg, vals.shape)
     else:
         w4 = wg[:, np.arange(wg.shape[1]) if groups is None else np.asarray(groups)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        qq = np.where(w4 > 1e-6, vals * vals / w4, 0.0).astype(np.float32)
+    qq = _squared_values(vals, w4)
     a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
     if known is not None:
         nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
@@ -154,13 +148,26 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     shape = (r_n, k_n, span, span)
     a, b, b2 = a.reshape(shape), b.reshape(shape), b2.reshape(shape)
     if known is None:
-        nn = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)[..., None, None].astype(np.float32)
-        sq = vals.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
-        qsq = qq.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
+        nn, sq, qsq = _template_moments(vals, w4, qq)
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
     return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, min_var=min_var,
                              map_partly_known=known is not None)
+
+
+def _squared_values(vals: np.ndarray, w4: np.ndarray) -> np.ndarray:
+    """``w q^2`` of templates premultiplied by their weights (``vals = w q``), float32."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(w4 > 1e-6, vals * vals / w4, 0.0).astype(np.float32)
+
+
+def _template_moments(vals: np.ndarray, w4: np.ndarray, qq: np.ndarray):
+    """Support ``nn``, ``sq`` = sum q and ``qsq`` = sum q^2 of each template over its own
+    weights (the map known everywhere under it), each (R, K or 1, 1, 1) float32."""
+    nn = np.maximum(w4.sum((2, 3), dtype=np.float64), 1e-9)[..., None, None].astype(np.float32)
+    sq = vals.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
+    qsq = qq.sum((2, 3), dtype=np.float64)[..., None, None].astype(np.float32)
+    return nn, sq, qsq
 
 
 def _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, *, min_var: float, map_partly_known: bool) -> np.ndarray:
