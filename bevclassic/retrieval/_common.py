@@ -15,7 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import wrap_angle
+from ..geometry import MapFrame, wrap_angle
 from ..grid import SearchGrid
 from ..raster import BEVRaster
 
@@ -56,6 +56,12 @@ class Positions:
         cols = grid.cells_of(np.stack([xs, np.full(w, y1)], -1), clip=True)[:, 1]
         rows = grid.cells_of(np.stack([np.full(h, x0), ys], -1), clip=True)[:, 0]
         return cls(grid, (ox, oy), float(resolution), (h, w), rows, cols)
+
+    @classmethod
+    def of_canvas(cls, grid: SearchGrid, frame: MapFrame, pad: int) -> "Positions":
+        """Positions of a canvas padded by ``pad`` pixels (origin ``pad`` pixels in from its north-west corner)."""
+        r = frame.resolution
+        return cls.of(grid, r, (frame.bounds[0] + pad * r, frame.bounds[3] - pad * r))
 
     def world(self, i, j) -> np.ndarray:
         """World (x, y) of (possibly fractional) position indices."""

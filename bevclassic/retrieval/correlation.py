@@ -67,9 +67,7 @@ class CorrelationIndex:
 
     @property
     def positions(self) -> C.Positions:
-        r = self.frame.resolution
-        origin = (self.frame.bounds[0] + self.pad * r, self.frame.bounds[3] - self.pad * r)
-        return C.Positions.of(self.grid, r, origin)
+        return C.Positions.of_canvas(self.grid, self.frame, self.pad)
 
     @classmethod
     def build(cls, grid: SearchGrid, specs, canvas: F.MapCanvas) -> "CorrelationIndex":

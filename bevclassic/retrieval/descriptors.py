@@ -176,8 +176,7 @@ class DescriptorRetriever:
                               pad=size // 2, edge_sigma_m=cfg.edge_sigma_m)
         kern = ring_kernels(size, cfg.resolution, cfg.radius_m, cfg.rings, cfg.harmonics)
         r = cfg.resolution
-        full = C.Positions.of(grid, r, (canvas.frame.bounds[0] + canvas.pad * r,
-                                        canvas.frame.bounds[3] - canvas.pad * r))
+        full = C.Positions.of_canvas(grid, canvas.frame, canvas.pad)
         K = len(self.specs)
         if cfg.mode == "cells":
             pos = _cell_centre_positions(grid, None)

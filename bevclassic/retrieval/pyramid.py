@@ -76,8 +76,7 @@ class LocalCanvas:
     extra: int
 
     def positions(self, grid: SearchGrid) -> C.Positions:
-        r = self.frame.resolution
-        return C.Positions.of(grid, r, (self.frame.bounds[0] + self.pad * r, self.frame.bounds[3] - self.pad * r))
+        return C.Positions.of_canvas(grid, self.frame, self.pad)
 
     def meta(self) -> dict:
         return {"bounds": list(self.frame.bounds), "res": self.frame.resolution, "pad": self.pad,
@@ -136,9 +135,7 @@ class PyramidIndex:
 
     def positions(self, level: str) -> C.Positions:
         if level == "coarse":
-            r = self.coarse_frame.resolution
-            return C.Positions.of(self.grid, r, (self.coarse_frame.bounds[0] + self.coarse_pad * r,
-                                                 self.coarse_frame.bounds[3] - self.coarse_pad * r))
+            return C.Positions.of_canvas(self.grid, self.coarse_frame, self.coarse_pad)
         return getattr(self, level).positions(self.grid)
 
     def save(self, path: str | Path) -> None:
