@@ -632,6 +632,7 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
     P = frame.pixel_from_ego()
     poses = cloud.sweep_poses
     current = int(np.argmin([np.linalg.norm(m[:2, 3]) + abs(np.arctan2(m[1, 0], m[0, 0])) for m in poses]))
+    c = frame.pixel_centers_ego()
     acc = cnt = None
     base = None
     for s in range(len(poses)):
@@ -646,7 +647,6 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
         out = _single_bev(own, frame, cfg, classes)
         M = pixel_transform(P, Pose2D.from_matrix(poses[s]), P)
         # near returns are denser and their labels more reliable: weight by range
-        c = frame.pixel_centers_ego()
         w = out.raster.valid / (1.0 + np.hypot(c[..., 0] - org[0], c[..., 1] - org[1]) / cfg.fusion_range_m)
         lay = warp_layers(out.raster.layers * w, M, frame.shape, interpolation="nearest")
         val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
@@ -711,7 +711,8 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
         road, walk, valid = sweep_passes(hroad)
 
     obst_pts = inside & (hgt > cfg.obstacle_min_m) & (hgt < cfg.obstacle_max_m)
-    obstacle = (np.bincount(flat[obst_pts], minlength=H * W) >= 1).reshape(H, W)
+    obst_n = np.bincount(flat[obst_pts], minlength=H * W)
+    obstacle = (obst_n >= 1).reshape(H, W)
     if cfg.close_px > 0:
         k = _disk(cfg.close_px)
         valid = cv2.morphologyEx(valid.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
@@ -722,10 +723,9 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     if cfg.walls_valid:
         # tall vertical structure (walls, building fronts, poles): certainly not drivable,
         # and it outlines the street for the matcher
-        low_n = np.bincount(flat[obst_pts], minlength=H * W)
         tall_pts = inside & (hgt >= cfg.obstacle_max_m) & (hgt < cfg.wall_max_m)
         tall_n = np.bincount(flat[tall_pts], minlength=H * W)
-        wall = ((low_n >= 2) & (tall_n >= 2)).reshape(H, W) & ~road
+        wall = ((obst_n >= 2) & (tall_n >= 2)).reshape(H, W) & ~road
         valid = valid | wall
 
     paint_score = normalize_intensity(cloud, hgt, is_ground, cfg=cfg.markings)
