@@ -160,12 +160,13 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
         if area < cfg.crossing_min_px or min(w, h) < 5:
             continue
         region = lab == i
+        painted = region & paint
         # stripes: several separate paint blobs with gaps between them, not one solid patch
-        pieces = len(np.unique(paint_lab[region & paint]))
-        fill = (paint & region).sum() / area
+        pieces = len(np.unique(paint_lab[painted]))
+        fill = painted.sum() / area
         if pieces < cfg.crossing_min_stripes or fill > cfg.crossing_max_fill:
             continue
-        pr, pc = np.nonzero(region & paint)
+        pr, pc = np.nonzero(painted)
         (_, _), (rw, rh), _ = cv2.minAreaRect(np.c_[pc, pr].astype(np.float32))
         if min(rw, rh) + 1 >= cfg.crossing_min_width_m / frame.resolution:
             crossing |= region
