@@ -220,11 +220,10 @@ class _TownLookup:
     same as ``MapFrame.to_pixel``) in float32, without building (N, 2) arrays.
     """
 
-    def __init__(self, frame, app):
+    def __init__(self, frame):
         self.x0, self.y1 = float(frame.bounds[0]), float(frame.bounds[3])
         self.inv_res = 1.0 / float(frame.resolution)
         self.H, self.W = frame.shape
-        self.app = app
 
     def uv(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """OpenCV pixel-centre coordinates (continuous pixel - 0.5) of world points."""
@@ -259,7 +258,7 @@ def render_camera(town, pose: Pose2D, camera: Camera, *, night: bool = False, ra
     rng = rng if rng is not None else np.random.default_rng(0)
     app = _appearance(town, config)
     frame = town.frame
-    look = _TownLookup(frame, app)
+    look = _TownLookup(frame)
     w, h = camera.size
     g0 = float(look.linear(app["ground"], np.array([pose.x]), np.array([pose.y]))[0])
     d_ego, slope, ux_e, uy_e = _ray_table(camera)
