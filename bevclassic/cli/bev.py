@@ -88,7 +88,7 @@ def _stat_pictures(result) -> dict[str, np.ndarray]:
 
 
 def _load_input(args):
-    """(SensorInput, sample id or file stem, Sample or None)."""
+    """(SensorInput, sample id or file stem)."""
     from ..errors import InputError
     from ..stages import SensorInput
 
@@ -103,7 +103,7 @@ def _load_input(args):
         if not sample.sensors or "lidar" not in sample.sensors:
             raise InputError("sample has no sensors.lidar", file=src / "samples.jsonl", line=sample.line,
                              key="sensors.lidar")
-        return SensorInput(sample.sensors, dict(sample.context), src), sample.id, sample
+        return SensorInput(sample.sensors, dict(sample.context), src), sample.id
     if not src.exists():
         raise InputError("no such file or dataset folder", file=src)
     sensors = {"lidar": src.name}
@@ -115,7 +115,7 @@ def _load_input(args):
         except json.JSONDecodeError as e:
             raise InputError(f"--T is not valid JSON: {e}", key="--T") from None
     stem = src.name.split(".")[0]
-    return SensorInput(sensors, {}, src.parent), stem, None
+    return SensorInput(sensors, {}, src.parent), stem
 
 
 def run(args) -> int:
@@ -125,7 +125,7 @@ def run(args) -> int:
     from ..viz import colorize, save_rgb
 
     out = Path(args.out)
-    inputs, name, _ = _load_input(args)
+    inputs, name = _load_input(args)
     options = parse_overrides(args.set)
     if args.history is not None:
         options["max_history"] = args.history
