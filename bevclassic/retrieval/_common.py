@@ -19,7 +19,7 @@ from ..geometry import MapFrame, wrap_angle
 from ..grid import SearchGrid
 from ..raster import BEVRaster
 
-__all__ = ["Positions", "cell_pool", "margin_of", "nms_peaks", "heading_modes", "parabola",
+__all__ = ["Positions", "cell_pool", "margin_of", "nms_peaks", "heading_modes", "parabola", "peak_offset",
            "save_npz", "load_npz", "valid_fraction"]
 
 
@@ -158,6 +158,15 @@ def parabola(sm: float, s0: float, sp: float) -> float:
     if not (np.isfinite(sm) and np.isfinite(sp)) or den >= 0:
         return 0.0
     return float(np.clip(0.5 * (sm - sp) / den, -0.5, 0.5))
+
+
+def peak_offset(surface: np.ndarray, i: int, j: int) -> tuple[float, float]:
+    """Sub-pixel (di, dj) of the peak at (i, j) of a 2-D surface, by :func:`parabola` along
+    each axis (0 on the surface's edge)."""
+    h, w = surface.shape
+    di = parabola(surface[i - 1, j], surface[i, j], surface[i + 1, j]) if 0 < i < h - 1 else 0.0
+    dj = parabola(surface[i, j - 1], surface[i, j], surface[i, j + 1]) if 0 < j < w - 1 else 0.0
+    return di, dj
 
 
 def valid_fraction(query: BEVRaster) -> float:

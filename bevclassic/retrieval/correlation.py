@@ -203,9 +203,7 @@ class CorrelationRetriever:
             a, b = divmod(int(np.argmax(sub)), sub.shape[1])
             i, j = int(ii[a]), int(jj[b])
             k = int(best_rot[i, j])
-            sl = vol[k]
-            di = C.parabola(sl[i - 1, j], sl[i, j], sl[i + 1, j]) if 0 < i < pos.shape[0] - 1 else 0.0
-            dj = C.parabola(sl[i, j - 1], sl[i, j], sl[i, j + 1]) if 0 < j < pos.shape[1] - 1 else 0.0
+            di, dj = C.peak_offset(vol[k], i, j)
             prof = vol[:, i, j]
             dk = C.parabola(prof[k - 1], prof[k], prof[(k + 1) % len(yaws)])
             x, y = pos.world(i + di, j + dj)

@@ -344,9 +344,7 @@ class PyramidRetriever:
         """Position index of a coarse peak, sub-pixel by parabola when ``coarse_subpixel``."""
         if not self.config.coarse_subpixel:
             return i, j
-        h, w = surface.shape
-        di = C.parabola(surface[i - 1, j], surface[i, j], surface[i + 1, j]) if 0 < i < h - 1 else 0.0
-        dj = C.parabola(surface[i, j - 1], surface[i, j], surface[i, j + 1]) if 0 < j < w - 1 else 0.0
+        di, dj = C.peak_offset(surface, i, j)
         return i + di, j + dj
 
     def _support(self, query: BEVRaster):
