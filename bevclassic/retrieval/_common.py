@@ -19,8 +19,8 @@ from ..geometry import MapFrame, wrap_angle
 from ..grid import SearchGrid
 from ..raster import BEVRaster
 
-__all__ = ["Positions", "cell_pool", "margin_of", "nms_peaks", "heading_modes", "parabola", "peak_offset",
-           "save_npz", "load_npz", "valid_fraction"]
+__all__ = ["Positions", "cell_pool", "top_cells", "margin_of", "nms_peaks", "heading_modes", "parabola",
+           "peak_offset", "save_npz", "load_npz", "valid_fraction"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,6 +95,21 @@ def cell_pool(surface: np.ndarray, pos: Positions) -> np.ndarray:
     pooled = np.maximum.reduceat(np.maximum.reduceat(surface, r_starts, axis=0), c_starts, axis=1)
     out[np.ix_(pos.cell_rows[r_starts], pos.cell_cols[c_starts])] = pooled
     return out
+
+
+def top_cells(cell_scores: np.ndarray, surface: np.ndarray, pos: Positions, k: int):
+    """The ``k`` best scored cells, best first, each as ``((r, c), (i, j))`` with ``(i, j)``
+    the best position of ``surface`` inside the cell; cells without a finite score are skipped."""
+    n = cell_scores.shape[1]
+    for flat in np.argsort(-cell_scores, axis=None)[:k]:
+        r, c = divmod(int(flat), n)
+        if not np.isfinite(cell_scores[r, c]):
+            continue
+        ii = np.flatnonzero(pos.cell_rows == r)
+        jj = np.flatnonzero(pos.cell_cols == c)
+        sub = surface[np.ix_(ii, jj)]
+        a, b = divmod(int(np.argmax(sub)), sub.shape[1])
+        yield (r, c), (int(ii[a]), int(jj[b]))
 
 
 def margin_of(cell_scores: np.ndarray, best: tuple[int, int]) -> float:

@@ -189,19 +189,10 @@ class CorrelationRetriever:
         surface = vol.max(0)
         best_rot = vol.argmax(0)
         cells = C.cell_pool(surface, pos)
-        order = np.argsort(-cells, axis=None)[:cfg.max_candidates]
         sep = math.radians(cfg.heading_separation_deg)
         step = 2 * math.pi / len(yaws)
         entries = []
-        for flat in order:
-            r, c = divmod(int(flat), n)
-            if not np.isfinite(cells[r, c]):
-                continue
-            ii = np.flatnonzero(pos.cell_rows == r)
-            jj = np.flatnonzero(pos.cell_cols == c)
-            sub = surface[np.ix_(ii, jj)]
-            a, b = divmod(int(np.argmax(sub)), sub.shape[1])
-            i, j = int(ii[a]), int(jj[b])
+        for (r, c), (i, j) in C.top_cells(cells, surface, pos, cfg.max_candidates):
             k = int(best_rot[i, j])
             di, dj = C.peak_offset(vol[k], i, j)
             prof = vol[:, i, j]

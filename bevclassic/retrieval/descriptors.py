@@ -226,15 +226,7 @@ class DescriptorRetriever:
         ring_ok = cover >= cfg.min_ring_coverage
         weights = np.array([s.weight for s in self.specs])
         entries = []
-        for flat in np.argsort(-cells, axis=None)[:cfg.max_candidates]:
-            r, c = divmod(int(flat), n)
-            if not np.isfinite(cells[r, c]):
-                continue
-            ii = np.flatnonzero(pos.cell_rows == r)
-            jj = np.flatnonzero(pos.cell_cols == c)
-            sub = surface[np.ix_(ii, jj)]
-            a, b = divmod(int(np.argmax(sub)), sub.shape[1])
-            i, j = int(ii[a]), int(jj[b])
+        for (r, c), (i, j) in C.top_cells(cells, surface, pos, cfg.max_candidates):
             # heading: a_map = exp(-i k yaw) a_query, so maximise Re sum a_map conj(a_query) e^{i k yaw}
             cross = (index.coef[:, :, :, i, j] * np.conj(qcoef))[:, ring_ok] * weights[:, None, None]
             per_k = cross.sum((0, 1))  # (H+1,)
