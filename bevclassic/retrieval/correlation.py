@@ -123,10 +123,10 @@ class CorrelationRetriever:
         radius_m: float = 50.0
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
-        #: below this fraction of observed query pixels the retrieval declines
         #: marking-only channels are correlated within the query's farthest observed
         #: marking plus this margin (perception sees paint only near the car); < 0: whole disc
         marking_margin_m: float = 4.0
+        #: below this fraction of observed query pixels the retrieval declines
         min_valid_fraction: float = 0.02
         max_candidates: int = 10
         headings_per_candidate: int = 3
