@@ -81,9 +81,10 @@ class Positions:
 
 
 def cell_of_point(grid: SearchGrid, xy) -> tuple[int, int]:
-    """Cell of a world point, clamped into the window (sub-pixel peaks may sit on its edge)."""
-    x0, y0, x1, y1 = grid.window
-    return grid.cell_of((min(max(float(xy[0]), x0), x1), min(max(float(xy[1]), y0), y1)))
+    """Cell of a world point, the nearest cell when it lies outside the window (sub-pixel
+    peaks may sit just past its edge)."""
+    r, c = grid.cells_of((float(xy[0]), float(xy[1])), clip=True)
+    return int(r), int(c)
 
 
 def cell_pool(surface: np.ndarray, pos: Positions) -> np.ndarray:
