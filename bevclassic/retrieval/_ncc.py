@@ -253,16 +253,17 @@ def fast_shape(shape: tuple[int, int]) -> tuple[int, int]:
 
 def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple[int, int], vals: np.ndarray,
                            wts: np.ndarray, weights: np.ndarray, active: np.ndarray, *, out_shape,
-                           groups: np.ndarray | None = None,
-                           fft_shapes: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
+                           fft_shapes: Sequence[tuple[int, int]],
+                           groups: np.ndarray | None = None) -> np.ndarray:
     """:func:`matched_filter` for the templates and their 90, 180, 270 deg rotations.
 
     Correlating ``rot90(T, k)`` with the map equals correlating ``T`` with
     ``rot90(map, -k)`` and turning the result back, so only a quarter of the
     template spectra are computed. ``map_hat_specs[k]`` is the spectrum of
-    ``rot90(map, -k)`` (``k = 0..3``) zero-padded to ``fft_shapes[k]`` (default: the
-    turned map's own shape, a circular correlation whose wrap-around never reaches the
-    kept offsets), ``map_shape`` the ``(H, W)`` of the unrotated map canvas.
+    ``rot90(map, -k)`` (``k = 0..3``) zero-padded to ``fft_shapes[k]`` (at least the
+    turned map's own shape: at exactly that shape the correlation is circular, but its
+    wrap-around never reaches the kept offsets), ``map_shape`` the ``(H, W)`` of the
+    unrotated map canvas.
 
     Returns
     -------
@@ -277,7 +278,7 @@ def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple
     out = np.empty((4 * q.shape[0], oh, ow), np.float32)
     for k in range(4):
         turned = (h, w) if k % 2 == 0 else (w, h)
-        shape = tuple(fft_shapes[k]) if fft_shapes is not None else turned
+        shape = tuple(fft_shapes[k])
         if shape not in spec:
             spec[shape] = template_spectrum(q, shape)
         total = _channel_sum(spec[shape], map_hat_specs[k])
