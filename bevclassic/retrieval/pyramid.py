@@ -334,8 +334,8 @@ class PyramidRetriever:
             places = cfg.final_places if C.margin_of(cells, best_cell) < cfg.final_skip_margin else \
                 min(cfg.final_places, cfg.final_places_confident)
             if places > 0:
-                cells, entries, finals = self._rerank(query, index, fine, cells, coarse_cells, weights, active,
-                                                      support, sep, places=places)
+                cells, entries, finals = self._rerank(query, index, fine, cells, entries, coarse_cells, weights,
+                                                      active, support, sep, places=places)
                 debug["final_places"] = len(finals)
                 debug["final_hypotheses"] = finals
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
@@ -351,14 +351,15 @@ class PyramidRetriever:
         cfg = self.config
         return F.support_groups(self.specs, query, radius_m=cfg.radius_m, margin_m=cfg.marking_margin_m)
 
-    def _rerank(self, query, index: PyramidIndex, fine, cells, coarse_cells, weights, active, support, sep, *,
-                places: int):
+    def _rerank(self, query, index: PyramidIndex, fine, cells, entries, coarse_cells, weights, active, support,
+                sep, *, places: int):
         """Search the best ``places`` distinct refined places again at the final resolution.
 
         The finalists take their final score; every other refined hypothesis is moved onto
         the final scale by the median score change of the finalists and kept below the
         lowest finalist (they ranked lower at the fine level), so cell scores and margin
-        stay comparable.
+        stay comparable. When no finalist can be searched again, ``cells`` and ``entries``
+        (those of the refined hypotheses) are returned as they are.
         """
         cfg = self.config
         finalists = []
@@ -377,7 +378,7 @@ class PyramidRetriever:
                                    span_deg=cfg.final_span_deg, step_deg=cfg.final_step_deg)
         kept = [(h, a) for h, a in zip(finalists, again) if a is not None]
         if not kept:
-            return cells, self._cells(fine, coarse_cells, sep, coarse_scale=False, unrefined=cells)[1], []
+            return cells, entries, []
         finals = [a for _, a in kept]
         shift = float(np.median([h[0] - a[0] for h, a in kept]))
         floor = min(f[0] for f in finals) - 1e-6
