@@ -48,7 +48,9 @@ PIC = REPO / "eval" / "lidar"
 FRAME = EgoFrame.square(100.0, 0.5)
 EVAL_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
 #: front-end variants of the simulated localization rows (label -> LidarBEVConfig options)
-SIM_VARIANTS = {"default": {}, "low reference + walls": {"level_reference": "low", "walls_valid": True}}
+SIM_VARIANTS = {"default": {}, "low reference": {"level_reference": "low"},
+                "session 2 default": {"markings": {"evidence": "lines"}, "reentry_factor": 1.5,
+                                      "material_labels": False}}
 #: front-end variants of the Argoverse 2 rows (label suffix -> LidarBEVConfig options)
 AV2_VARIANTS = {"": None, ", wide mask": {"walls_valid": True, "raised_known_m": 20.0},
                 ", low reference": {"level_reference": "low"}}
@@ -574,7 +576,10 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--skip-loc", action="store_true", help="no localization runs")
     ap.add_argument("--loc-samples", type=int, default=40, help="simulated localization poses per condition")
-    ap.add_argument("--frames", default="1,2,4", help="accumulated sweeps of the simulated localization rows")
+    ap.add_argument("--frames", default="1,2,4,8", help="accumulated sweeps of the simulated localization rows")
+    ap.add_argument("--sensors", default="32,64",
+                    help="simulated sensors of the localization rows: 32 (dry and rain, every front-end "
+                         "variant) and/or 64 (HDL-64E like, dry, default front end)")
     ap.add_argument("--notes-only", action="store_true",
                     help="only rewrite the 'Reading the numbers' section of --out (no measurements)")
     args = ap.parse_args(argv)
@@ -601,6 +606,13 @@ def main(argv=None) -> int:
         pics.update(p)
         rows.update({f"{k}, 64 beams": v for k, v in r64.items()})
         loc_rows = bench_sim_localization(n_loc, frames=frames, variants=SIM_VARIANTS) if n_loc else []
+        for r in loc_rows:
+            r["sensor"] = "32 beams"
+        if n_loc and "64" in args.sensors.split(","):
+            # the 64-beam sensor: dry only, the default front end and its truth-in-mask diagnostic
+            r64 = bench_sim_localization(n_loc, frames=frames, variants={"default": {}}, conditions=(False,),
+                                         sim_config=SimLidarConfig.hdl64())
+            loc_rows += [dict(r, sensor="64 beams") for r in r64]
         lines += ["## Simulated lidar in synthetic towns", "",
                   "Sensors: default 32 beams (HDL-32E like nuScenes': -30..+10 deg, 0.3 deg azimuth, ~35k "
                   "returns); *64 beams*: `SimLidarConfig.hdl64()` (HDL-64E / Argoverse 2 like: -24.9..+2 deg, "
@@ -623,14 +635,14 @@ def main(argv=None) -> int:
                           "relative poses. Front-end variants (`LidarBEVConfig` options): "
                           + "; ".join(f"*{k}*: `{json.dumps(v) if v else 'defaults'}`" for k, v in SIM_VARIANTS.items())
                           + ". *observed*: mean fraction of the 100 m square in the validity mask.", "",
-                      "| condition | front end | sweeps | samples | observed | R@1m | R@2m | R@5m | R@2m and 2 deg | BEV ms |",
-                      "|---|---|---|---|---|---|---|---|---|---|"]
-            for r in sorted(loc_rows, key=lambda r: (r["condition"] != "dry", r["variant"].startswith("diag"),
+                      "| sensor | condition | front end | sweeps | samples | observed | R@1m | R@2m | R@5m | R@2m and 2 deg | BEV ms |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|"]
+            for r in sorted(loc_rows, key=lambda r: (r["sensor"], r["condition"] != "dry", r["variant"].startswith("diag"),
                                                      list(SIM_VARIANTS).index(r["variant"]) if r["variant"] in SIM_VARIANTS else 0,
                                                      r["frames"])):
                 obs = f"{r['valid']:.2f}" if r["valid"] == r["valid"] else ""
                 ms = f"{r['ms']:.0f}" if r["ms"] == r["ms"] else ""
-                lines.append(f"| {r['condition']} | {r['variant']} | {r['frames']} | {r['n']} | {obs} | {r['R@1m']:.2f} | "
+                lines.append(f"| {r['sensor']} | {r['condition']} | {r['variant']} | {r['frames']} | {r['n']} | {obs} | {r['R@1m']:.2f} | "
                              f"{r['R@2m']:.2f} | {r['R@5m']:.2f} | {r['R@2m&2deg']:.2f} | {ms} |")
         lines.append("")
     if AV2.exists():

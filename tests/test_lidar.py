@@ -215,12 +215,17 @@ def test_low_level_reference_keeps_the_street_on_slopes(slope):
         lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(level_reference="lowest"))
 
 
-def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not():
+@pytest.mark.parametrize("evidence", ["lines", "expected"])
+def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not(evidence):
+    from bevclassic.lidar.markings import MarkingConfig
+
     town = _street(edge_lines=True)
     pose = Pose2D(0.0, -2.0, 0.0)
-    out = lidar_bev(simulate_sweep(town, pose, rng=np.random.default_rng(4)), frame=FRAME)
+    cfg = LidarBEVConfig(markings=MarkingConfig(evidence=evidence))
+    out = lidar_bev(simulate_sweep(town, pose, rng=np.random.default_rng(4)), frame=FRAME, config=cfg)
     ego = FRAME.pixel_centers_ego()
-    div = out.raster.layer("divider") >= 0.5
+    ev = out.raster.layer("divider")
+    div = ev > 0
     street_y = ego[..., 1][div] + pose.y  # yaw 0: street y = ego y + the ego's y
     # the dashed centre line (street y = 0, ego y = +2) is found over tens of metres ...
     on_centre = np.abs(ego[..., 1][div] - 2.0) < 1.0
@@ -229,6 +234,44 @@ def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not():
     # ... and the bright edge lines (ego y = -2.6 and +6.6) are not dividers
     assert on_centre.mean() >= 0.8, np.round(street_y[~on_centre], 1)
     assert out.markings.paint[np.abs(np.abs(ego[..., 1] - 2.0) - 4.6) < 0.5].sum() > 20  # seen as paint
+    if evidence == "expected":
+        # paint returns on the line are 1, asphalt returns on it 0, and the cells along it that
+        # no return reached hold the observed fraction of paint (a 3 m / 6 m dash: ~1/3)
+        line = np.abs(ego[..., 1] - 2.0) < 0.5
+        seen = out.stats.ground_count > 0
+        paint = out.markings.paint
+        assert (line & paint).sum() >= 15 and np.all(ev[line & paint & (ev > 0)] == 1.0)
+        assert np.all(ev[line & seen & ~paint] == 0.0)
+        gaps = ev[line & ~seen & div]
+        assert len(gaps) >= 20 and np.all((gaps > 0.2) & (gaps < 0.6)), np.unique(gaps)
+        assert np.array_equal(out.markings.divider, ev >= 0.5)
+    with pytest.raises(ValueError, match="evidence"):
+        lidar_bev(simulate_sweep(town, pose, rng=np.random.default_rng(4)), frame=FRAME,
+                  config=LidarBEVConfig(markings=MarkingConfig(evidence="dots")))
+
+
+def test_material_labels_tell_walkway_from_verge_and_step_aside_without_contrast():
+    from bevclassic.lidar.simulate import SimLidarConfig
+
+    town = _street()
+    pose = Pose2D(0.0, -2.0, 0.05)
+    cloud = simulate_sweep(town, pose, rng=np.random.default_rng(0))
+    gt = render_query(town.map, pose, FRAME)
+    street_y = FRAME.pixel_centers_ego()[..., 1] + pose.y
+    verge = (np.abs(street_y) > 8.5) & (np.abs(street_y) < 11.5)  # +0.12 m, terrain, not walkway
+    plain = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material_labels=False)).raster
+    mat = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material_labels=True)).raster
+    walk_on_verge = lambda b: int(((b.layer("walkway") >= 0.5) & verge).sum())
+    # the verge is raised like the sidewalk (3 cm lower) but darker: material takes a quarter
+    # of the geometry's walkway off it (measured 444 -> 307 cells) and keeps the street
+    assert walk_on_verge(mat) <= 0.8 * walk_on_verge(plain), (walk_on_verge(plain), walk_on_verge(mat))
+    assert _iou_valid(mat, gt, "drivable_area") >= 0.85 and _iou_valid(mat, gt, "walkway") >= 0.4
+    # a sensor whose sidewalk looks like its asphalt: the gate leaves the geometry alone
+    dull = SimLidarConfig(intensity_concrete=9.0, intensity_terrain=9.0)
+    flat = simulate_sweep(town, pose, rng=np.random.default_rng(0), config=dull)
+    a = lidar_bev(flat, frame=FRAME, config=LidarBEVConfig(material_labels=False)).raster
+    b = lidar_bev(flat, frame=FRAME, config=LidarBEVConfig(material_labels=True)).raster
+    assert np.array_equal(a.valid, b.valid) and np.array_equal(a.layers, b.layers)
 
 
 def test_simulated_rain_degrades_gracefully():

@@ -67,6 +67,13 @@ class LidarBEVConfig:
     #: the Gaussian, but next to raised ground it stays at road level, so a curb step into
     #: raised ground is not halved)
     level_reference: str = "smooth"
+    #: "low": the residual taken is this percentile of the residuals within the window (0 = the
+    #: minimum); cells without own ground returns count as +inf
+    level_low_percentile: float = 0.0
+    #: "low": the reference goes at most this far below the smooth surface, metres (0 = no limit):
+    #: enough to undo the pull of raised ground beside the road (half a curb), not so far that
+    #: a drain or verge lower than a cambered road becomes the road's level
+    level_low_max_m: float = 0.0
     #: polar bins without ground returns borrow the level of returns this many azimuth bins
     #: away at the same range (rings are sampled more sparsely than the bins)
     azimuth_fill_bins: int = 0
@@ -75,7 +82,9 @@ class LidarBEVConfig:
     #: ... but never less than this (real returns are noisy at the 2-3 cm level), metres
     curb_hint_min_m: float = 0.06
     #: re-entering the road from raised ground needs a drop of this many curb steps ...
-    reentry_factor: float = 1.5
+    #: (1.5 until session 3: a far road return after a gap, whose threshold has grown by the
+    #: drift, then needed ~0.18 m and a road seen across a sidewalk stayed unknown)
+    reentry_factor: float = 1.0
     #: ... landing within this of the vehicle's road level, metres (inf = no check)
     reentry_tol_m: float = 0.1
     #: how fast the running surface level follows accepted returns (0..1)
@@ -123,6 +132,34 @@ class LidarBEVConfig:
     accumulation: str = "per_sweep"
     #: per_sweep: a sweep's evidence at range r weighs 1 / (1 + r / this), metres
     fusion_range_m: float = 15.0
+    #: per_sweep: "mean" (the weighted mean of the sweeps that observed a cell) or "nearest"
+    #: (the sweep that observed it from the shortest range decides it)
+    fusion: str = "mean"
+    #: label ground cells by their surface material too (:func:`material_labels`): the sweep's
+    #: own geometric road and walkway returns calibrate what asphalt and walkway look like in
+    #: per-laser normalized intensity; where the two differ clearly, ground cells the march left
+    #: unknown are labelled road / walkway / other ground by intensity (road also needs road
+    #: height), and raised cells the march called walkway but that look like neither are
+    #: other ground. Off when the sweep's road and walkway do not differ (the gate below)
+    material_labels: bool = True
+    #: the gate: walkway returns at least this much brighter than road returns (median of the
+    #: log of the per-laser normalized intensity; 0.4 = x1.5)
+    material_min_sep: float = 0.4
+    #: a cell is road (walkway) material when its mean log intensity lies within this fraction
+    #: of the separation of the road (walkway) median
+    material_band: float = 0.3
+    #: road material also needs the cell's level within this of the road returns' level, metres
+    material_road_tol_m: float = 0.06
+    #: cells with fewer ground returns than this are not labelled by material
+    material_min_returns: int = 1
+    #: a material label needs this many like-labelled cells among its 5 x 5 neighbours (0: none)
+    material_min_neighbours: int = 0
+    #: walkway material is calibrated on the geometry's walkway returns this close to the road
+    #: (other ground on raised returns farther than ``walkway_max_width_m``), metres
+    material_calib_m: float = 2.0
+    #: the log intensity of a return is averaged with its neighbours along the ring (this many
+    #: returns in all, same surface band): one return's speckle is ~25 %
+    material_smooth_returns: int = 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,10 +226,147 @@ def _level_reference(ground: GroundModel, cfg: "LidarBEVConfig") -> GroundModel:
     # pulls the smooth surface up) it drops back to the road. Only cells with their own
     # ground returns: interpolated cells are guesses
     res = np.where(ground.support, ground.height.astype(np.float64) - smooth, np.inf)
-    low = minimum_filter(res, size=size, mode="nearest")
+    if cfg.level_low_percentile > 0:
+        from scipy.ndimage import percentile_filter
+
+        # a low percentile instead of the minimum: a drain or a verge lower than the road is a
+        # narrow strip of the window, a raised lot beside the road leaves the road its share
+        low = percentile_filter(res, cfg.level_low_percentile, size=size, mode="nearest")
+    else:
+        low = minimum_filter(res, size=size, mode="nearest")
     low = np.where(np.isfinite(low), low, 0.0)
+    if cfg.level_low_max_m > 0:
+        low = np.maximum(low, -cfg.level_low_max_m)
     h = smooth + gaussian_filter(low, 1.0, mode="nearest")
     return GroundModel(h.astype(np.float32), ground.support, ground.cell_m, ground.origin_m, ground.plane)
+
+
+def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray, flat: np.ndarray,
+                    inside: np.ndarray, road: np.ndarray, walk: np.ndarray, cfg: "LidarBEVConfig", *,
+                    resolution: float):
+    """Surface material of ground cells from intensity, calibrated on the sweep's own labels.
+
+    Intensity is normalized per laser by the median of that laser's returns on the road the
+    geometry found (gain and the slow range fall-off cancel); ``x = log(I / median)``. The
+    road returns give ``x`` ~ 0, the walkway returns (raised ground next to a curb) their own
+    median ``mu_w``. When ``mu_w >= material_min_sep`` the two materials are told apart per
+    cell by the mean ``x`` of its ground returns (paint, ``x`` >= log 3, is left out).
+
+    Parameters
+    ----------
+    cloud : PointCloud (one sweep, ego frame)
+    hroad : (N,) float, height above the road-level reference
+    is_ground : (N,) bool
+    flat, inside : (N,) int / bool, canvas cell of every point and whether it is on the canvas
+    road, walk : (H, W) bool, the geometry's road and walkway
+    cfg : LidarBEVConfig
+
+    Returns
+    -------
+    None when the gate fails (no intensity or ring, too few labelled returns, or road and
+    walkway alike); else a dict of (H, W) bool ``road``, ``walkway``, ``other`` (ground of
+    neither material) and the float ``separation``.
+    """
+    if cloud.intensity is None or cloud.ring is None:
+        return None
+    H, W = road.shape
+    n = H * W
+    g = inside & is_ground & (cloud.intensity > 0)
+    if g.sum() < 200:
+        return None
+    ring = cloud.ring.astype(np.int64)
+    ring = ring - ring.min()
+    nr = int(ring.max()) + 1
+    on_road = np.zeros(len(g), bool)
+    on_walk = np.zeros(len(g), bool)
+    on_road[g] = road.reshape(-1)[flat[g]]
+    on_walk[g] = walk.reshape(-1)[flat[g]]
+    inten = cloud.intensity.astype(np.float64)
+    sel = np.flatnonzero(on_road)
+    med, cnt = cell_percentile(ring[sel], inten[sel], nr, 50.0)
+    ok_ring = (cnt >= 15) & (med > 0)
+    norm = np.where(ok_ring[ring], med[ring], np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = np.log(inten / norm)
+    use = g & np.isfinite(x) & (x < np.log(3.0))
+    x = _ring_smooth(cloud, x, use, cfg.material_smooth_returns)
+    import cv2
+
+    # walkway calibration: raised returns right behind the road's edge (a sidewalk is 2-4 m
+    # wide; farther back the march's walkway may be a verge)
+    dist = cv2.distanceTransform((~road).astype(np.uint8), cv2.DIST_L2, 3).reshape(-1)
+    near_edge = np.zeros(len(g), bool)
+    near_edge[g] = dist[flat[g]] * resolution <= cfg.material_calib_m
+    r_x = x[use & on_road]
+    w_x = x[use & on_walk & near_edge]
+    if len(r_x) < 100 or len(w_x) < 30:
+        return None
+    mu_r, mu_w = float(np.median(r_x)), float(np.median(w_x))
+    sep = mu_w - mu_r
+    if sep < cfg.material_min_sep:
+        return None
+    lvl_r = float(np.median(hroad[use & on_road]))
+    # the other ground (verges, lots, yards): raised returns far from the road
+    far = np.zeros(len(g), bool)
+    far[g] = dist[flat[g]] * resolution > cfg.walkway_max_width_m
+    o_x = x[use & far & (hroad - lvl_r > cfg.material_road_tol_m)]
+    mu_o = float(np.median(o_x)) if len(o_x) >= 30 else np.nan
+    f = flat[use]
+    cnt_c = np.bincount(f, minlength=n)
+    mean_x = np.bincount(f, weights=x[use], minlength=n) / np.maximum(cnt_c, 1)
+    mean_h = np.bincount(f, weights=hroad[use], minlength=n) / np.maximum(cnt_c, 1)
+    enough = cnt_c >= max(1, cfg.material_min_returns)
+    raised = mean_h - lvl_r > cfg.material_road_tol_m
+    band = cfg.material_band * sep
+    is_r = enough & (np.abs(mean_x - mu_r) <= band) & ~raised
+    # raised ground: walkway or other by the nearer median (other only when it differs from
+    # the walkway's by the gate's separation; else raised ground of walkway material is walkway)
+    if np.isfinite(mu_o) and abs(mu_w - mu_o) >= 0.5 * cfg.material_min_sep:
+        mid = 0.5 * (mu_w + mu_o)
+        w_side = (mean_x > mid) if mu_w > mu_o else (mean_x < mid)
+        is_w = enough & raised & w_side & (np.abs(mean_x - mu_w) <= band)
+        other = enough & raised & ~w_side & (np.abs(mean_x - mu_o) <= band)
+    else:
+        is_w = enough & raised & (np.abs(mean_x - mu_w) <= band)
+        other = np.zeros(n, bool)
+    shp = (H, W)
+    if cfg.material_min_neighbours > 0:
+        # a material label stands when the cells around it (5 x 5) agree: a ring crossing a
+        # surface gives an arc of like cells, a lone bright or dark return is speckle
+        def agreed(m):
+            m = m.reshape(shp).astype(np.float32)
+            k = cv2.boxFilter(m, -1, (5, 5), normalize=False)
+            return ((m > 0) & (k >= cfg.material_min_neighbours + 1)).reshape(-1)
+
+        is_r, is_w, other = agreed(is_r), agreed(is_w), agreed(other)
+    return {"road": is_r.reshape(shp), "walkway": is_w.reshape(shp), "other": other.reshape(shp),
+            "separation": sep}
+
+
+def _ring_smooth(cloud: PointCloud, x: np.ndarray, use: np.ndarray, k: int) -> np.ndarray:
+    """Running mean of ``x`` over ``k`` consecutive ``use`` returns of the same ring (by azimuth
+    around the sensor); returns whose window crosses a ring end or an azimuth gap > 2 deg keep
+    their own value. Other entries are returned unchanged."""
+    if k <= 1:
+        return x
+    out = x.copy()
+    idx = np.flatnonzero(use)
+    if len(idx) < 2 * k:
+        return out
+    org = cloud.origins[0, :2] if cloud.origins is not None else np.zeros(2)
+    az = np.arctan2(cloud.xyz[idx, 1] - org[1], cloud.xyz[idx, 0] - org[0])
+    ring = cloud.ring[idx].astype(np.int64)
+    order = np.lexsort((az, ring))
+    v, rg, a = x[idx][order], ring[order], az[order]
+    h = k // 2
+    cs = np.concatenate([[0.0], np.cumsum(v)])
+    i = np.arange(h, len(v) - h)
+    mean = (cs[i + h + 1] - cs[i - h]) / (2 * h + 1)
+    ok = (rg[i - h] == rg[i + h]) & (a[i + h] - a[i - h] < np.radians(2.0))
+    sm = v.copy()
+    sm[i[ok]] = mean[ok]
+    out[idx[order]] = sm
+    return out
 
 
 def _cell_index(frame: EgoFrame, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -612,6 +786,8 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     """
     cfg = config or LidarBEVConfig()
     frame = frame or EgoFrame.square(100.0, 0.5)
+    if cfg.fusion not in ("mean", "nearest"):
+        raise ValueError(f"fusion must be 'mean' or 'nearest', got {cfg.fusion!r}")
     if cfg.accumulation not in ("per_sweep", "merged"):
         raise ValueError(f"accumulation must be 'per_sweep' or 'merged', got {cfg.accumulation!r}")
     n_sweeps = 0 if cloud.sweep is None else len(np.unique(cloud.sweep))
@@ -648,11 +824,24 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
         M = pixel_transform(P, Pose2D.from_matrix(poses[s]), P)
         # near returns are denser and their labels more reliable: weight by range
         w = out.raster.valid / (1.0 + np.hypot(c[..., 0] - org[0], c[..., 1] - org[1]) / cfg.fusion_range_m)
-        lay = warp_layers(out.raster.layers * w, M, frame.shape, interpolation="nearest")
-        val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
-        acc, cnt = (lay, val) if acc is None else (acc + lay, cnt + val)
+        if cfg.fusion == "nearest":
+            # the sweep that saw a cell from closest decides it alone
+            lay = warp_layers(out.raster.layers, M, frame.shape, interpolation="nearest")
+            val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
+            if acc is None:
+                acc, cnt = lay * (val > 0), val
+            else:
+                better = val > cnt
+                acc = np.where(better[None], lay, acc)
+                cnt = np.maximum(cnt, val)
+        else:
+            lay = warp_layers(out.raster.layers * w, M, frame.shape, interpolation="nearest")
+            val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
+            acc, cnt = (lay, val) if acc is None else (acc + lay, cnt + val)
         if s == current or base is None:
             base = out
+    if cfg.fusion == "nearest":
+        acc, cnt = acc, np.where(cnt > 0, 1.0, 0.0).astype(np.float32)
     raster = BEVRaster((acc / np.maximum(cnt, 1e-6)).astype(np.float32), tuple(classes), frame, cnt > 0)
     return LidarBEV(raster, base.stats, base.ground, base.obstacle, base.curb, base.markings, len(cloud))
 
@@ -720,6 +909,14 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
         road = (road_c & valid & ~obstacle) | road
         walk = cv2.morphologyEx(walk.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool) & valid
     walk &= ~road
+    if cfg.material_labels:
+        mat = material_labels(cloud, hroad, is_ground, flat, inside, road, walk, cfg,
+                              resolution=frame.resolution)
+        if mat is not None:
+            new = ~valid & (mat["road"] | mat["walkway"] | mat["other"])
+            road = road | (new & mat["road"])
+            walk = (walk & ~(mat["other"] & ~mat["walkway"])) | (new & mat["walkway"])
+            valid = valid | new
     if cfg.walls_valid:
         # tall vertical structure (walls, building fronts, poles): certainly not drivable,
         # and it outlines the street for the matcher
@@ -733,8 +930,8 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     marks = detect_markings(stats, road, frame=frame, config=cfg.markings, boundary=curb | (valid & ~road))
 
     layers = np.zeros((len(classes), H, W), np.float32)
-    evidence = {"drivable_area": road, "walkway": walk, "divider": marks.divider,
-                "ped_crossing": marks.ped_crossing, "stop_line": marks.stop_line}
+    evidence = {"drivable_area": road, "walkway": walk, "divider": marks.layer("divider"),
+                "ped_crossing": marks.layer("ped_crossing"), "stop_line": marks.layer("stop_line")}
     for i, c in enumerate(classes):
         if c in evidence:
             layers[i] = evidence[c]

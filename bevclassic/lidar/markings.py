@@ -67,6 +67,14 @@ class MarkingConfig:
     stop_max_px: int = 24
     #: fraction of a stop-line segment's pixels that must be paint (solid, not dashed)
     stop_fill: float = 0.7
+    #: class evidence of the marking layers: "lines" (1 on every pixel of an accepted divider
+    #: segment or crossing region) or "expected": 1 on the paint returns of an accepted segment
+    #: or region, 0 on the cells along it whose ground returns are asphalt, and, on the cells
+    #: along it that no ground return reached, the fraction of its observed cells that are paint
+    #: (a dashed line ~1/3, a solid line ~1, zebra stripes ~1/2): the 0.5 m map lines are thin
+    #: and a ring samples a line in a few cells, so drawing the whole segment claims paint in
+    #: the gaps of dashes and stripes that nobody saw
+    evidence: str = "expected"
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,6 +82,8 @@ class Markings:
     """Marking evidence on the BEV canvas: (H, W) bool layers and the line segments.
 
     ``segments``: (K, 4) int array of x0, y0, x1, y1 in pixel columns/rows (OpenCV).
+    ``evidence``: float32 (H, W) class evidence in [0, 1] per marking class (see
+    ``MarkingConfig.evidence``); the bool layers are ``evidence >= 0.5`` with ``"expected"``.
     """
 
     paint: np.ndarray
@@ -81,6 +91,13 @@ class Markings:
     ped_crossing: np.ndarray
     stop_line: np.ndarray
     segments: np.ndarray = field(default_factory=lambda: np.zeros((0, 4), int))
+    evidence: dict = field(default_factory=dict)
+
+    def layer(self, name: str) -> np.ndarray:
+        """Float evidence of ``name`` (``divider``, ``ped_crossing``, ``stop_line``)."""
+        if name in self.evidence:
+            return self.evidence[name]
+        return getattr(self, name).astype(np.float32)
 
 
 def normalize_intensity(cloud: PointCloud, hgt: np.ndarray, is_ground: np.ndarray, *,
@@ -138,6 +155,8 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
     import cv2
 
     cfg = config or MarkingConfig()
+    if cfg.evidence not in ("lines", "expected"):
+        raise ValueError(f"markings evidence must be 'lines' or 'expected', got {cfg.evidence!r}")
     H, W = frame.shape
     with np.errstate(invalid="ignore"):
         paint_pts = np.nan_to_num(stats.paint_score, nan=0.0) >= cfg.paint_sigma
@@ -182,6 +201,8 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
     paint3 = cv2.dilate(paint.astype(np.uint8), k3).astype(bool)
     seen3 = cv2.dilate((stats.ground_count > 0).astype(np.uint8), k3).astype(bool)
     kept = []
+    # expected evidence: per pixel the largest observed fill of the divider segments through it
+    div_fill = np.zeros((H, W), np.float32)
     for x0, y0, x1, y1 in segs:
         length = float(np.hypot(x1 - x0, y1 - y0))
         # image columns run along ego -y, rows along ego -x: lateral = along columns
@@ -194,12 +215,39 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
                 cv2.line(stop, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
                 kept.append((x0, y0, x1, y1))
                 continue
-        if length >= cfg.divider_min_px and _line_fill(x0, y0, x1, y1, paint3, seen3) >= cfg.divider_fill:
-            cv2.line(divider, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
-            kept.append((x0, y0, x1, y1))
+        if length >= cfg.divider_min_px:
+            fill = _line_fill(x0, y0, x1, y1, paint3, seen3)
+            if fill >= cfg.divider_fill:
+                cv2.line(divider, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
+                line = np.zeros((H, W), np.uint8)
+                cv2.line(line, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
+                np.maximum(div_fill, line.astype(np.float32) * min(fill, 1.0), out=div_fill)
+                kept.append((x0, y0, x1, y1))
     divider_b = divider.astype(bool) & near_road & ~crossing
     if boundary is not None and cfg.edge_line_m > 0 and boundary.any():
         dist = cv2.distanceTransform((~boundary).astype(np.uint8), cv2.DIST_L2, 3) * frame.resolution
         divider_b &= dist > cfg.edge_line_m
     stop_b = stop.astype(bool) & near_road & ~crossing
-    return Markings(paint, divider_b, crossing, stop_b, np.asarray(kept, int).reshape(-1, 4))
+    segs_kept = np.asarray(kept, int).reshape(-1, 4)
+    if cfg.evidence == "lines":
+        return Markings(paint, divider_b, crossing, stop_b, segs_kept)
+    seen = stats.ground_count > 0
+    # dividers: the segment's pixels and their +-1 px neighbours (the Hough line is a pixel
+    # off the paint now and then); paint there is 1, asphalt 0, unseen cells the segment's fill
+    on_line = cv2.dilate(divider_b.astype(np.uint8), k3).astype(bool)
+    fill3 = cv2.dilate(div_fill * divider_b, k3)
+    div_ev = np.where(divider_b & ~seen, fill3, 0.0).astype(np.float32)
+    div_ev[on_line & paint & ~crossing] = 1.0
+    div_ev[divider_b & seen & ~paint] = 0.0
+    # crossings: stripes of paint with asphalt between; unseen cells get the region's fill
+    cross_ev = np.zeros((H, W), np.float32)
+    if crossing.any():
+        n_c, lab_c = cv2.connectedComponents(crossing.astype(np.uint8), connectivity=8)
+        for i in range(1, n_c):
+            reg = lab_c == i
+            obs = reg & seen
+            f = float(paint[obs].mean()) if obs.any() else 0.5
+            cross_ev[reg & ~seen] = f
+        cross_ev[crossing & paint] = 1.0
+    ev = {"divider": div_ev, "ped_crossing": cross_ev, "stop_line": stop_b.astype(np.float32)}
+    return Markings(paint, div_ev >= 0.5, cross_ev >= 0.5, stop_b, segs_kept, ev)
