@@ -24,7 +24,8 @@ from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
 from ..raster import CLASSES, BEVRaster, MapRaster
 
 __all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapCanvas",
-           "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "support_groups",
+           "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "channel_structure_m2",
+           "support_groups",
            "apply_support", "MARKING_CLASSES", "templates", "disc_mask",
            "template_size"]
 
@@ -274,6 +275,19 @@ def channel_variance(q: QueryPyramid) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         sq = np.where(q.weight > 1e-6, q.values.astype(np.float64) ** 2 / q.weight, 0.0).sum((1, 2))
     return sq / n - mu ** 2
+
+
+def channel_structure_m2(q: QueryPyramid) -> np.ndarray:
+    """(K,) observed structure of each query channel: its squared deviations from the mean,
+    summed over the observed pixels, in m^2.
+
+    For a binary channel covering a share ``p`` of the observed area ``A`` this is
+    ``p (1 - p) A``, about the observed area of the rarer of "class" and "no class". It
+    does not shrink with the size of the observed area, unlike the per-pixel variance,
+    by which a stop line or a few divider dashes in a 100 m disc look like nothing.
+    """
+    n = float(q.weight.sum())
+    return channel_variance(q) * n * q.frame.resolution ** 2
 
 
 def templates(q: QueryPyramid, yaws: Sequence[float], *, resolution: float, size: int,

@@ -26,6 +26,14 @@
    is already ``final_skip_margin`` or more, only the best place is re-searched (to
    sharpen its pose).
 
+Every level scores the same *active* channels: those the query observed at least
+``min_channel_area_m2`` of (:func:`~bevclassic.retrieval._features.channel_structure_m2`).
+A per-pixel variance test, as before, switched off exactly the rarest and most
+discriminative evidence (a stop line or a few divider dashes are far below 0.1 % of a
+100 m disc): on the tuning seeds it had the crossing channel off in 90 % and the
+divider in 70 % of the queries, and several look-alikes won only because the
+marking that told them apart did not count.
+
 Grid cells holding a refined hypothesis get its fine score; the other cells get
 their coarse score mapped onto the fine scale by a least-squares line through the
 refined peaks and kept below the lowest refined score (they were ranked lower), so
@@ -216,6 +224,10 @@ class PyramidRetriever:
         #: marking plus this margin (perception sees paint only near the car); < 0: whole disc
         marking_margin_m: float = 4.0
         min_valid_fraction: float = 0.02
+        #: a channel takes part when the query observed at least this much of its structure
+        #: (:func:`~bevclassic.retrieval._features.channel_structure_m2`, m^2 at the query's
+        #: resolution); < 0: the per-pixel variance test (> 1e-3 at the fine resolution)
+        min_channel_area_m2: float = 1.0
         max_candidates: int = 10
 
         def __post_init__(self):
@@ -276,7 +288,7 @@ class PyramidRetriever:
                                 resolutions=[cfg.coarse_resolution / cfg.supersample])
         (qf,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m,
                                 resolutions=[cfg.fine_resolution / cfg.supersample])
-        active = F.channel_variance(qf) > 1e-3
+        active = self._active(query, qf)
         if not active.any():
             return Retrieval.failed("query has no structure inside its valid area", n)
         weights = np.array([s.weight for s in self.specs])
@@ -339,6 +351,14 @@ class PyramidRetriever:
                 debug["final_places"] = len(finals)
                 debug["final_hypotheses"] = finals
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
+
+    def _active(self, query: BEVRaster, qf: F.QueryPyramid) -> np.ndarray:
+        """(K,) bool, the channels that take part in the score (see ``min_channel_area_m2``)."""
+        cfg = self.config
+        if cfg.min_channel_area_m2 < 0:
+            return F.channel_variance(qf) > 1e-3
+        (q0,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m, resolutions=[query.resolution])
+        return F.channel_structure_m2(q0) >= cfg.min_channel_area_m2
 
     def _peak_at(self, surface: np.ndarray, i: int, j: int) -> tuple[float, float]:
         """Position index of a coarse peak, sub-pixel by parabola when ``coarse_subpixel``."""
