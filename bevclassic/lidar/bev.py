@@ -20,9 +20,14 @@ Pipeline of :func:`lidar_bev`:
    Only what the march can vouch for is *valid*: road, raised ground near its curb,
    the feet of obstacles; shadows, long ambiguous gaps and ground after unexplained
    level jumps stay unknown, so the matcher ignores them.
-5. Painted markings (:mod:`.markings`) from ground-return intensity normalized per
+5. Surface material (:func:`material_labels`, ``material_labels=True``): the march's own
+   road and walkway returns calibrate what asphalt and walkway look like in per-laser
+   normalized intensity; where they differ clearly, ground cells the march left unknown
+   become road / walkway / other ground by material, and walkway that looks like neither
+   is dropped. A sweep whose sidewalk looks like its asphalt keeps the geometry alone.
+6. Painted markings (:mod:`.markings`) from ground-return intensity normalized per
    laser and range: dividers (long thin lines), crossings (stripes), stop lines
-   (transverse bars).
+   (transverse bars), as expected paint per cell (``MarkingConfig.evidence``).
 """
 from __future__ import annotations
 
@@ -67,13 +72,6 @@ class LidarBEVConfig:
     #: the Gaussian, but next to raised ground it stays at road level, so a curb step into
     #: raised ground is not halved)
     level_reference: str = "smooth"
-    #: "low": the residual taken is this percentile of the residuals within the window (0 = the
-    #: minimum); cells without own ground returns count as +inf
-    level_low_percentile: float = 0.0
-    #: "low": the reference goes at most this far below the smooth surface, metres (0 = no limit):
-    #: enough to undo the pull of raised ground beside the road (half a curb), not so far that
-    #: a drain or verge lower than a cambered road becomes the road's level
-    level_low_max_m: float = 0.0
     #: polar bins without ground returns borrow the level of returns this many azimuth bins
     #: away at the same range (rings are sampled more sparsely than the bins)
     azimuth_fill_bins: int = 0
@@ -226,17 +224,8 @@ def _level_reference(ground: GroundModel, cfg: "LidarBEVConfig") -> GroundModel:
     # pulls the smooth surface up) it drops back to the road. Only cells with their own
     # ground returns: interpolated cells are guesses
     res = np.where(ground.support, ground.height.astype(np.float64) - smooth, np.inf)
-    if cfg.level_low_percentile > 0:
-        from scipy.ndimage import percentile_filter
-
-        # a low percentile instead of the minimum: a drain or a verge lower than the road is a
-        # narrow strip of the window, a raised lot beside the road leaves the road its share
-        low = percentile_filter(res, cfg.level_low_percentile, size=size, mode="nearest")
-    else:
-        low = minimum_filter(res, size=size, mode="nearest")
+    low = minimum_filter(res, size=size, mode="nearest")
     low = np.where(np.isfinite(low), low, 0.0)
-    if cfg.level_low_max_m > 0:
-        low = np.maximum(low, -cfg.level_low_max_m)
     h = smooth + gaussian_filter(low, 1.0, mode="nearest")
     return GroundModel(h.astype(np.float32), ground.support, ground.cell_m, ground.origin_m, ground.plane)
 
