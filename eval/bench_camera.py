@@ -27,7 +27,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bevclassic.camera.ipm import ipm_mosaic  # noqa: E402
-from bevclassic.camera.occupancy import ground_occupancy  # noqa: E402
 from bevclassic.camera.rig import nuscenes_rig, read_image  # noqa: E402
 from bevclassic.geometry import EgoFrame, Pose2D  # noqa: E402
 from bevclassic.raster import CLASSES, render_query  # noqa: E402
@@ -224,7 +223,7 @@ def _pose_task(job: tuple) -> dict:
     from bevclassic.protocol import perturbed_window
     from bevclassic.synth.poses import odometry_rel_poses, trajectory_back
 
-    k, pose, frames, keep_pictures = job
+    k, pose, frames, keep_pictures, localize = job
     town, seed, loc = _W["town"], _W["seed"], _W["localizer"]
     frame = EgoFrame.square(100.0, 0.5)
     t0 = time.process_time()
@@ -232,8 +231,8 @@ def _pose_task(job: tuple) -> dict:
     wb = perturbed_window(pose.xy, np.random.default_rng([seed, 99, k]), map_bounds=town.frame.bounds)
     window = town.map.crop(wb)
     grid = SearchGrid(window.frame.bounds, 10)
-    index = loc.prepare(window, grid)
-    out = {"k": k, "iou": {}, "err": {}, "yaw_err": {}, "cpu_loc": [], "pictures": None}
+    index = loc.prepare(window, grid) if localize else None
+    out = {"k": k, "iou": {}, "err": {}, "yaw_err": {}, "cpu_loc": [], "pictures": None, "confusion": {}}
     earlier = []
     if frames > 1:
         hrng = np.random.default_rng([seed, 7, k])
@@ -254,6 +253,16 @@ def _pose_task(job: tuple) -> dict:
             fused = _W["fusion"].run(inputs)
             cam = _W["camera"].run(inputs)
             bevs = {"lidar": fused.lidar.with_classes(CLASSES), "camera": cam.bev, "fused": fused.bev}
+            # confusion counts of each fused input on its own observed ground (--calibrate)
+            inputs_seen = {"lidar": bevs["lidar"], "camera": fused.camera.bev, "camera_shadow": fused.camera_shadow}
+            for name, b in inputs_seen.items():
+                if b is None:
+                    continue
+                seen = b.valid & gt.valid
+                for c in CLASSES:
+                    p, g = b.layer(c) >= 0.5, gt.layer(c) >= 0.5
+                    out["confusion"][(ctx, name, c)] = np.array(
+                        [np.sum(p & g & seen), np.sum(~p & g & seen), np.sum(p & ~g & seen), np.sum(~p & ~g & seen)])
             # IoU counts on the pixels the fused BEV observed (one region for all three)
             region = fused.bev.valid & gt.valid
             for name, b in bevs.items():
@@ -262,7 +271,7 @@ def _pose_task(job: tuple) -> dict:
                     g = gt.layer(c) >= 0.5
                     out["iou"][(ctx, name, c)] = (int(np.sum(p & g & region)), int(np.sum((p | g) & region)))
                 out["iou"][(ctx, name, "observed")] = (int(b.valid.sum()), 1)
-            for name, b in bevs.items():
+            for name, b in (bevs.items() if localize else ()):
                 t1 = time.process_time()
                 res = loc.localize(SensorInput(sensors={}, context={}, query=b), window, grid, index=index)
                 out["cpu_loc"].append(time.process_time() - t1)
@@ -290,32 +299,87 @@ def _binom_p(wins: int, losses: int) -> float:
     return float(binomtest(wins, n, 0.5).pvalue)
 
 
+def run_poses(*, poses: int, town_seed: int, localize: bool, workers: int = 1, frames: int = 1,
+              fusion_options: dict | None = None, localizer_options: dict | None = None) -> tuple[list, float]:
+    """Every pose of one town in every context (see :func:`_pose_task`); results by pose, wall s."""
+    from bevclassic.synth import make_town, sample_drive_pose
+
+    town = make_town(town_seed, size_m=500.0)
+    rng = np.random.default_rng(town_seed)
+    pose_list = [sample_drive_pose(town, rng) for _ in range(poses)]
+    jobs = [(k, p, frames, k == 0, localize) for k, p in enumerate(pose_list)]
+    t_wall = time.time()
+    if workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker,
+                                         initargs=(town_seed, fusion_options or {}, localizer_options or {})) as pool:
+            results = list(pool.imap_unordered(_pose_task, jobs))
+    else:
+        _init_worker(town_seed, fusion_options or {}, localizer_options or {})
+        results = [_pose_task(j) for j in jobs]
+    results.sort(key=lambda r: r["k"])
+    return results, time.time() - t_wall
+
+
+FUSED_INPUTS = ("lidar", "camera", "camera_shadow")
+TABLE_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
+
+
+def calibrate(lines: list[str], *, poses: int, town_seeds: list[int], workers: int, frames: int,
+              fusion_options: dict) -> None:
+    """Measure each fused input's (LLR+, LLR-) per context and class on tuning towns."""
+    from bevclassic.segmentation.fusion import likelihood_ratios
+
+    total: dict = {}
+    for seed in town_seeds:
+        results, _ = run_poses(poses=poses, town_seed=seed, localize=False, workers=workers, frames=frames,
+                               fusion_options=fusion_options)
+        for r in results:
+            for key, c in r["confusion"].items():
+                total[key] = total.get(key, 0) + c
+    lines += ["## Evidence tables measured on tuning towns", "",
+              f"Town seeds {', '.join(map(str, town_seeds))} (500 m, organic), {poses} drive poses each x 3 "
+              "contexts. Each input of the fusion is scored on the ground it observed (reading =",
+              "evidence >= 0.5 against the map at the true pose): `LLR+ = log(TPR / FPR)`, "
+              "`LLR- = log((1 - TPR) / (1 - FPR))`",
+              "(Laplace-smoothed; `0 / 0` = fewer than 50 true pixels or 20 'present' readings). "
+              "These are the",
+              "defaults of `FusionSegmenter.Config` (`camera` = lidar-masked camera, `camera_shadow` = "
+              "unmasked camera on the",
+              "ground the mask removed). TPR / FPR in brackets.", "",
+              "| context | input | " + " | ".join(TABLE_CLASSES) + " |", "|---|---|" + "---:|" * len(TABLE_CLASSES)]
+    for ctx in CONTEXTS:
+        for name in FUSED_INPUTS:
+            cells = []
+            for c in TABLE_CLASSES:
+                cnt = total.get((ctx, name, c))
+                if cnt is None:
+                    cells.append("-")
+                    continue
+                tp, fn, fp, tn = (float(x) for x in cnt)
+                pos, neg = likelihood_ratios(cnt)
+                cells.append(f"{pos:+.2f} / {neg:+.2f} ({tp / max(tp + fn, 1):.2f}, {fp / max(fp + tn, 1):.3f})")
+            lines.append(f"| {ctx} | {name} | " + " | ".join(cells) + " |")
+    lines += [""]
+    for ctx in CONTEXTS:
+        for name in FUSED_INPUTS:
+            vals = {c: likelihood_ratios(total[(ctx, name, c)]) for c in CLASSES if (ctx, name, c) in total}
+            lines.append(f"    {ctx}.{name}: " + ", ".join(f"{c}=({p:.2f}, {n:.2f})" for c, (p, n) in vals.items()))
+    lines += [""]
+
+
 def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool, workers: int = 1,
               frames: int = 1, fusion_options: dict | None = None,
               localizer_options: dict | None = None) -> None:
     import cv2
 
     from bevclassic.registry import create
-    from bevclassic.synth import make_town, sample_drive_pose
 
     fusion_options = fusion_options or {}
     localizer_options = localizer_options or {}
-    town = make_town(town_seed, size_m=500.0)
-    rng = np.random.default_rng(town_seed)
-    pose_list = [sample_drive_pose(town, rng) for _ in range(poses)]
-    jobs = [(k, p, frames, k == 0) for k, p in enumerate(pose_list)]
-    t_wall = time.time()
-    if workers > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers, initializer=_init_worker,
-                                         initargs=(town_seed, fusion_options, localizer_options)) as pool:
-            results = list(pool.imap_unordered(_pose_task, jobs))
-    else:
-        _init_worker(town_seed, fusion_options, localizer_options)
-        results = [_pose_task(j) for j in jobs]
-    t_wall = time.time() - t_wall
-    results.sort(key=lambda r: r["k"])
+    results, t_wall = run_poses(poses=poses, town_seed=town_seed, localize=localize, workers=workers,
+                                frames=frames, fusion_options=fusion_options, localizer_options=localizer_options)
     n_samples = 3 * poses
     cpu = sum(r["cpu_total"] for r in results)
     weights = create("segmenter", "fusion", fusion_options).config
@@ -325,17 +389,17 @@ def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool, w
               "cameras: the current frame. Fusion options: "
               + (f"`{json.dumps(fusion_options)}`" if fusion_options else "defaults") + "; localizer: `fast`"
               + (f" with `{json.dumps(localizer_options)}`" if localizer_options else "") + ".", "",
-              "Context weights used (`FusionSegmenter.Config`, trust per sensor and class; "
-              f"min_support {weights.min_support}):", "",
-              "| context | lidar drivable / walkway / carpark | lidar paint (crossing, stop, divider) "
-              "| camera drivable / walkway | camera paint |", "|---|---:|---:|---:|---:|"]
+              "Evidence tables used (`FusionSegmenter.Config`, `(LLR+, LLR-)` per input and class, "
+              f"measured on towns 5-7, see `camera_calibration.md`; min_evidence {weights.min_evidence}, "
+              f"camera quality {'on' if weights.camera_quality else 'off'}, camera_shadow "
+              f"{'on' if weights.camera_shadow else 'off'}):", "",
+              "| context | input | " + " | ".join(TABLE_CLASSES) + " |", "|---|---|" + "---:|" * len(TABLE_CLASSES)]
     for ctx in ("day", "night", "rain", "night_rain"):
         w = getattr(weights, ctx)
-        lines.append(f"| {ctx} | {w.lidar.drivable_area:g} / {w.lidar.walkway:g} / {w.lidar.carpark_area:g} "
-                     f"| {w.lidar.ped_crossing:g}, {w.lidar.stop_line:g}, {w.lidar.divider:g} "
-                     f"| {w.camera.drivable_area:g} / {w.camera.walkway:g} | {w.camera.ped_crossing:g}, "
-                     f"{w.camera.stop_line:g}, "
-                     f"{w.camera.divider:g} |")
+        for name in FUSED_INPUTS:
+            t = getattr(w, name)
+            lines.append(f"| {ctx} | {name} | " + " | ".join(f"{t.get(c)[0]:+.2f} / {t.get(c)[1]:+.2f}"
+                                                              for c in TABLE_CLASSES) + " |")
     lines += ["", "### Per-class IoU", "",
               "IoU per class (evidence >= 0.5), pooled over the poses (sum of intersections / sum of",
               "unions), judged on the pixels the fused BEV observed (a sensor's unobserved pixels count",
@@ -404,6 +468,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--poses", type=int, default=30, help="drive poses (each in day, night and rain)")
     ap.add_argument("--town-seed", type=int, default=3)
+    ap.add_argument("--calibrate", metavar="SEEDS", default=None,
+                    help="instead of the benchmark: measure the fusion's evidence tables on these tuning "
+                         "town seeds (e.g. 5,6,7) and write them to --out (default camera_calibration.md)")
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--no-localize", action="store_true", help="skip the localization table")
     ap.add_argument("--workers", type=int, default=1, help="process pool size for the simulated part")
@@ -412,9 +479,21 @@ def main(argv=None) -> int:
                     help="fusion segmenter option, e.g. --fusion-set night.camera.divider=0.3")
     ap.add_argument("--set", dest="localizer_set", action="append", default=[], metavar="KEY=VALUE",
                     help="localizer override on top of the fast preset, e.g. --set retriever.options.peaks=20")
-    ap.add_argument("--out", default=str(REPO / "eval" / "results" / "camera.md"))
+    ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.out is None:
+        args.out = str(REPO / "eval" / "results" / ("camera_calibration.md" if args.calibrate else "camera.md"))
     cmd = "  .venv/bin/python eval/bench_camera.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.calibrate:
+        from bevclassic.config import parse_overrides
+
+        lines = ["# Fusion evidence tables (camera + lidar, per context)", "",
+                 "Reproduce:", "", "```", cmd.rstrip(), "```", ""]
+        calibrate(lines, poses=args.poses, town_seeds=[int(x) for x in args.calibrate.split(",")],
+                  workers=args.workers, frames=args.frames, fusion_options=parse_overrides(args.fusion_set))
+        Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
+        print("\n".join(lines))
+        return 0
     lines = ["# Camera IPM, camera segmentation and context-aware fusion", "",
              "Reproduce:", "", "```", cmd.rstrip(), "```", ""]
     real_keyframe(lines)

@@ -1,4 +1,4 @@
-"""Context-aware fusion: the weight table, validity, and fused IoU on a simulated sample."""
+"""Context-aware fusion: measured evidence tables, validity, and fused IoU on a simulated sample."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,7 +8,7 @@ from bevclassic.errors import ConfigError
 from bevclassic.geometry import EgoFrame
 from bevclassic.raster import CLASSES, BEVRaster, render_query
 from bevclassic.registry import create
-from bevclassic.segmentation.fusion import ClassWeights, SensorWeights, context_name, fuse_evidence
+from bevclassic.segmentation.fusion import ClassEvidence, context_name, fuse_evidence, likelihood_ratios
 from bevclassic.stages import SensorInput
 
 FRAME = EgoFrame((4, 4), 0.5)
@@ -21,45 +21,82 @@ def _raster(value: float, valid_cols) -> BEVRaster:
     return BEVRaster(layers, CLASSES, FRAME, valid)
 
 
-def test_fuse_evidence_is_the_weighted_mean_over_observing_sensors():
-    lidar = _raster(1.0, slice(0, 3))   # observes columns 0-2
-    camera = _raster(0.0, slice(2, 4))  # observes columns 2-3
-    w = SensorWeights(lidar=ClassWeights(divider=3.0), camera=ClassWeights(divider=1.0, walkway=0.0))
-    out = fuse_evidence({"lidar": lidar, "camera": camera}, w)
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def test_fuse_evidence_sums_measured_log_likelihood_ratios():
+    lidar = _raster(1.0, slice(0, 3))   # observes columns 0-2, says "divider"
+    camera = _raster(0.0, slice(2, 4))  # observes columns 2-3, says "no divider"
+    tables = {"lidar": ClassEvidence(divider=(3.0, -0.5)), "camera": ClassEvidence(divider=(2.0, -1.0))}
+    out = fuse_evidence({"lidar": lidar, "camera": camera}, tables, min_evidence=0.5)
     d = out.layer("divider")
-    np.testing.assert_allclose(d[:, 0], 1.0)      # lidar only
-    np.testing.assert_allclose(d[:, 2], 0.75)     # 3 * 1 + 1 * 0 over 3 + 1
-    np.testing.assert_allclose(d[:, 3], 0.0)      # camera only
-    np.testing.assert_allclose(out.layer("walkway")[:, 3], 0.0)  # camera has no walkway say
+    np.testing.assert_allclose(d[:, 0], _sigmoid(3.0), rtol=1e-6)        # lidar alone: its evidence stands
+    np.testing.assert_allclose(d[:, 2], _sigmoid(3.0 - 1.0), rtol=1e-6)  # the stronger reading wins
+    np.testing.assert_allclose(d[:, 3], _sigmoid(-1.0), rtol=1e-6)       # camera alone
     assert out.valid.all()
-    # a sensor with zero weight for every class observes nothing
-    off = SensorWeights(lidar=ClassWeights(), camera=ClassWeights(*([0.0] * 6)))
-    assert not fuse_evidence({"camera": camera}, off).valid.any()
+    # a class no sensor has a say on reads 0 (not 0.5) on valid pixels, like an undecided one
+    np.testing.assert_allclose(out.layer("walkway"), 0.0)
+    mixed = fuse_evidence({"lidar": lidar}, {"lidar": ClassEvidence(divider=(3.0, -0.5), walkway=(0.2, -0.2))})
+    np.testing.assert_allclose(mixed.layer("walkway")[:, 0], 0.0)
+    # an unsure reading (0.5) of a sensor with symmetric LLRs adds nothing: no dilution
+    unsure = _raster(0.5, slice(0, 4))
+    sym = dict(tables, camera=ClassEvidence(divider=(1.0, -1.0)))
+    np.testing.assert_allclose(fuse_evidence({"lidar": lidar, "camera": unsure}, sym).layer("divider")[:, 0],
+                               _sigmoid(3.0), rtol=1e-6)
+    # weak evidence alone decides nothing (like the night camera's road): not valid
+    weak = fuse_evidence({"camera": camera}, {"camera": ClassEvidence(divider=(0.4, -0.4))}, min_evidence=0.5)
+    assert not weak.valid.any() and not weak.layers.any()
+    # a raster without a table is an error, not silently ignored
+    with pytest.raises(ValueError, match="no evidence table"):
+        fuse_evidence({"radar": lidar}, tables)
+
+
+def test_pixel_quality_scales_evidence_and_zero_quality_adds_no_validity():
+    camera = _raster(1.0, slice(0, 4))
+    q = np.ones(FRAME.shape, np.float32)
+    q[:, 3] = 0.0   # e.g. unlit night ground: the camera saw noise there
+    q[:, 1] = 0.25
+    out = fuse_evidence({"camera": camera}, {"camera": ClassEvidence(divider=(3.0, -1.0))},
+                        quality={"camera": q}, min_evidence=1.0)
+    assert out.valid[:, 0].all() and out.valid[:, 2].all()
+    assert not out.valid[:, 1].any() and not out.valid[:, 3].any()  # 0.75 < 1.0; 0
+    np.testing.assert_allclose(out.layer("divider")[:, 0], _sigmoid(3.0), rtol=1e-6)
+    with pytest.raises(ValueError, match="quality"):
+        fuse_evidence({"camera": camera}, {"camera": ClassEvidence()}, quality={"camera": np.ones((2, 2))})
+
+
+def test_likelihood_ratios_from_counts():
+    # tp, fn, fp, tn: TPR 0.8, FPR 0.02 -> log(0.8 / 0.02) = +3.69, log(0.2 / 0.98) = -1.59 (smoothed)
+    pos, neg = likelihood_ratios((800, 200, 200, 9800))
+    assert pos == pytest.approx(np.log((801 / 1002) / (201 / 10002)), abs=0.01)
+    assert neg == pytest.approx(np.log((201 / 1002) / (9801 / 10002)), abs=0.01)
+    assert likelihood_ratios((10, 5, 3, 1000)) == (0.0, 0.0)  # too few true pixels to measure
 
 
 def test_context_tables_and_overrides():
     assert [context_name(c) for c in ({}, {"night": True}, {"rain": True}, {"night": True, "rain": True})] == \
         ["day", "night", "rain", "night_rain"]
-    seg = create("segmenter", "fusion", {"night": {"camera": {"divider": 0.9}}})
-    assert seg.config.night.camera.divider == 0.9
-    # the documented defaults: the camera is trusted less at night and for paint in rain,
-    # lidar paint most at night (the camera is nearly blind), lidar geometry always
+    seg = create("segmenter", "fusion", {"night": {"camera": {"divider": "3.5,-0.1"}}})
+    assert seg.config.night.camera.divider == (3.5, -0.1)
     d = create("segmenter", "fusion").config
-    assert d.night.camera.divider < d.day.camera.divider
-    assert d.night.camera.drivable_area < d.day.camera.drivable_area
-    assert d.rain.camera.divider < d.day.camera.divider
-    assert d.rain.lidar.divider <= d.day.lidar.divider < d.night.lidar.divider
-    assert d.rain.lidar.drivable_area == d.day.lidar.drivable_area == d.night.lidar.drivable_area == 1.0
-    # every camera road weight but night_rain's reaches min_support: the fused validity is the union
-    assert min(getattr(d, c).camera.drivable_area for c in ("day", "night", "rain")) >= d.min_support
+    # the measured tables say what the textbook says: the camera's road is worth much
+    # less at night and less in rain; the lidar's "not road" is strong in every context
+    assert d.night.camera.drivable_area[0] < 0.25 * d.day.camera.drivable_area[0]
+    assert d.rain.camera.drivable_area[0] < d.day.camera.drivable_area[0]
+    for ctx in ("day", "night", "rain"):
+        assert getattr(d, ctx).lidar.drivable_area[1] < -2.0
+    # so the night camera's road alone is below min_evidence: it adds no validity by itself
+    assert max(abs(x) for x in d.night.camera.drivable_area) < d.min_evidence
     with pytest.raises(ConfigError, match="dividr"):
-        create("segmenter", "fusion", {"night": {"camera": {"dividr": 0.9}}})
+        create("segmenter", "fusion", {"night": {"camera": {"dividr": "3,-1"}}})
     with pytest.raises(ConfigError, match="divider"):
-        create("segmenter", "fusion", {"day": {"lidar": {"divider": -1.0}}})
+        create("segmenter", "fusion", {"day": {"lidar": {"divider": "-1,-1"}}})
 
 
 @pytest.fixture(scope="module")
 def simulated_sample(tmp_path_factory):
+    """One pose of a small town: (inputs by day, inputs at night, truth)."""
     from bevclassic.camera.simulate import nuscenes_rig, simulate_cameras, write_camera_files
     from bevclassic.lidar import simulate_sweep
     from bevclassic.synth import make_town, sample_drive_pose
@@ -70,10 +107,13 @@ def simulated_sample(tmp_path_factory):
     rng = np.random.default_rng(0)
     cloud = simulate_sweep(town, pose, rng=rng)
     np.save(root / "lidar.npy", np.column_stack([cloud.xyz, cloud.intensity]).astype(np.float32))
-    cams = write_camera_files(root, "s", simulate_cameras(town, pose, rng=rng, rig=nuscenes_rig(scale=0.3)))
-    inputs = SensorInput(sensors={"lidar": "lidar.npy", "lidar_format": "npy", "cameras": cams},
-                         context={"night": False, "rain": False}, root=root)
-    return inputs, render_query(town.map, pose, EgoFrame.square(100.0, 0.5))
+    out = []
+    for night in (False, True):
+        shots = simulate_cameras(town, pose, night=night, rng=rng, rig=nuscenes_rig(scale=0.3))
+        cams = write_camera_files(root, "n" if night else "d", shots)
+        out.append(SensorInput(sensors={"lidar": "lidar.npy", "lidar_format": "npy", "cameras": cams},
+                               context={"night": night, "rain": False}, root=root))
+    return out[0], out[1], render_query(town.map, pose, EgoFrame.square(100.0, 0.5))
 
 
 def _iou(b: BEVRaster, gt: BEVRaster, cls: str, region) -> float:
@@ -83,31 +123,54 @@ def _iou(b: BEVRaster, gt: BEVRaster, cls: str, region) -> float:
 
 
 def test_fused_iou_on_simulated_sample(simulated_sample):
-    inputs, gt = simulated_sample
+    inputs, _, gt = simulated_sample
     out = create("segmenter", "fusion").run(inputs)
     assert out.context == "day"
     region = out.bev.valid & gt.valid
     lidar = _iou(out.lidar, gt, "drivable_area", region)
     camera = _iou(out.camera.bev, gt, "drivable_area", region)
     fused = _iou(out.bev, gt, "drivable_area", region)
-    # measured on this sample (2026-12-13 18:45): lidar 0.92, camera 0.81, fused 0.92
-    assert fused > 0.7, (lidar, camera, fused)
-    assert fused >= max(lidar, camera) - 0.06, (lidar, camera, fused)
-    # walkway: lidar 0.47, camera (light ground beside the road) 0.65, fused 0.55
+    # measured on this sample (2026-12-13 20:56, evidence tables): lidar 0.90, camera 0.81,
+    # fused 0.95 (session 2's weighted mean: 0.92 / 0.81 / 0.92)
+    assert fused > 0.9, (lidar, camera, fused)
+    assert fused >= max(lidar, camera) + 0.02, (lidar, camera, fused)
+    # walkway: lidar 0.45, camera (light ground beside the road) 0.65, fused 0.75
     walk = [_iou(b, gt, "walkway", region) for b in (out.lidar, out.camera.bev, out.bev)]
     assert walk[1] > 0.5, walk
-    assert walk[2] >= walk[0] - 0.02, walk
-    # the fused raster observes at least what each sensor observed
+    assert walk[2] >= max(walk[:2]) + 0.03, walk
+    # by day both sensors' readings are decisive: the fused raster observes all each observed
     assert np.all(out.bev.valid[out.lidar.valid]) and np.all(out.bev.valid[out.camera.bev.valid])
     # the lidar masked the IPM: fewer camera pixels than without occupancy
     nomask = create("segmenter", "fusion", {"occupancy_mask": False}).run(inputs)
     assert out.camera.ipm.valid.sum() < nomask.camera.ipm.valid.sum()
 
 
+def test_night_fusion_falls_back_to_the_lidar(simulated_sample):
+    _, night, gt = simulated_sample
+    out = create("segmenter", "fusion").run(night)
+    assert out.context == "night"
+    cam_only = out.camera.bev.valid & ~out.lidar.valid
+    # the night camera's road is worth +-0.4 log-odds: alone it decides nothing, so what
+    # the fused BEV adds beyond the lidar is only decisive camera paint (lit markings)
+    added = out.bev.valid & ~out.lidar.valid
+    assert cam_only.sum() > 500, cam_only.sum()
+    assert added.sum() < 0.1 * cam_only.sum(), (added.sum(), cam_only.sum())
+    region = out.bev.valid & gt.valid
+    lidar = _iou(out.lidar, gt, "drivable_area", region)
+    fused = _iou(out.bev, gt, "drivable_area", region)
+    assert fused >= lidar - 0.01, (lidar, fused)
+    # lit ground near the car is trusted, the unlit rest is not (measured from the images)
+    q = out.camera_quality
+    assert q is not None and np.all(q.noise > 0.012)
+    seen = out.camera.bev.valid
+    assert np.median(q.quality[seen & (q.snr >= 8)]) == 1.0
+    assert np.median(q.quality[seen & (q.snr < 3)]) == 0.0
+
+
 def test_camera_panels_for_bev_command(simulated_sample, tmp_path):
     from bevclassic.camera import bev_panels, camera_panels
 
-    inputs, _ = simulated_sample
+    inputs, _, _ = simulated_sample
     out = create("segmenter", "fusion").run(inputs)
     pics = camera_panels(out.camera, lidar=out.lidar, fused=out.bev, size=200)
     names = [c["name"] for c in inputs.sensors["cameras"]]
@@ -118,12 +181,3 @@ def test_camera_panels_for_bev_command(simulated_sample, tmp_path):
     files = bev_panels(inputs, tmp_path, args=None)
     assert {p.name for p in files} == {f"camera_{k}.png" for k in pics}
     assert all(p.is_file() for p in files)
-
-
-def test_min_support_keeps_a_distrusted_sensor_from_deciding_alone():
-    lidar = _raster(1.0, slice(0, 2))
-    camera = _raster(0.0, slice(1, 4))
-    w = SensorWeights(lidar=ClassWeights(), camera=ClassWeights(*([0.2] * 6)))
-    out = fuse_evidence({"lidar": lidar, "camera": camera}, w, min_support=0.3)
-    assert out.valid[:, :2].all() and not out.valid[:, 2:].any()
-    np.testing.assert_allclose(out.layer("divider")[:, 1], 1.0 / 1.2)

@@ -1,71 +1,57 @@
-"""The ``fusion`` segmenter: lidar + cameras, combined with context-aware weights.
+"""The ``fusion`` segmenter: lidar + cameras, combined as measured evidence per context.
 
-The classical counterpart of the paper's learned context weights. Each sensor
-gives per-class evidence ``e_s`` in [0, 1] and a validity ``v_s`` (observed
-there); the fused evidence of class ``c`` is the weighted mean over the sensors
-that observed the pixel::
+The classical counterpart of the paper's learned context weights, written as a
+naive-Bayes combination whose weights are *measured*, not guessed. Each sensor
+``s`` gives per-class evidence ``e_s,c`` in [0, 1] where it observed the ground.
+Its reading counts as a likelihood ratio: on the tuning towns (seeds 5-7, 60 poses,
+not the benchmark's town 3) a sensor that said "class c here" (``e >= 0.5``) was right
+with rate TPR and wrong with rate FPR, so its reading carries
+``LLR+ = log(TPR / FPR)`` when it says present and ``LLR- = log((1 - TPR) / (1 - FPR))``
+when it says absent. The fused log-odds of class ``c`` (flat prior) is::
 
-    e_c = sum_s w[ctx][s][c] * v_s * e_s,c / sum_s w[ctx][s][c] * v_s
+    l_c = sum_s q_s * (e_s,c * LLR+_s,c + (1 - e_s,c) * LLR-_s,c)
 
-with the weight table ``w`` chosen by the sample's context (``day``, ``night``,
-``rain``, ``night_rain``). A class is decided at a pixel where the summed weight
-of the sensors that observed it reaches ``min_support`` (so a distrusted sensor
-alone decides nothing); the pixel is valid where some class is decided. With the
-default tables every camera drivable weight reaches ``min_support`` except in
-``night_rain``, so the fused validity is the *union* of what the lidar and the
-camera observed, and each class's evidence comes from the sensors trusted for it
-in that context. The lidar also helps the camera *before* fusion: its occupied
-cells (and their shadows) are removed from the IPM, and its flat ground seeds the
-camera's road colour model.
+over the sensors that observed the pixel, with ``q_s`` in [0, 1] the pixel's quality
+(1 for the lidar; for the cameras the signal-to-noise and viewing distance measured
+from the images, :mod:`bevclassic.camera.quality`). A class is *decided* where
+``|l_c| >= min_evidence``; a pixel is valid where some class is decided. So:
 
-Default table (why):
+* where one sensor alone observed, its evidence stands (at its measured strength);
+* a confident reading is not diluted by an uncertain one (a near-zero LLR adds ~0);
+* a sensor whose readings carry no information in this context (the camera at night:
+  drivable LLR +0.38 / -0.41) decides nothing alone, and the fused BEV falls back to
+  the lidar there, while its lit, noise-free pixels still add their paint;
+* disagreements are settled by strength: by day the lidar's "not road" (-3.2) beats
+  the camera's "road" (+3.7) only barely, and the camera's "not road" (-1.5) beats
+  the lidar's "road" (+1.4), which over-calls road onto flat verges (FPR 0.25).
 
-======== ================================ =======================================
-context  lidar                            camera
-======== ================================ =======================================
-day      drivable, carpark 1.0; walkway   road 0.6, markings 0.5, walkway 0.6
-         0.3 and paint 0.3 (the camera    (colour leaks onto sidewalks and
-         sees both better by day)         verges); no carpark
-night    drivable, walkway, carpark 1.0;  road 0.3, markings 0.3, walkway 0 (only
-         paint 0.5                        lit ground is observed: headlights and
-                                          street lights; noise)
-rain     as day (paint 0.3: damped,       road 0.5, markings 0.3, walkway 0.5
-         dropped returns on a wet road)   (haze, glare blobs look like paint)
-night +  geometry 1.0, paint 0.4          as night before tuning (road 0.1,
-rain     (untuned)                        markings 0.2): the lidar alone decides
-======== ================================ =======================================
+The lidar also helps the camera *before* fusion: its occupied cells (and their
+shadows) are removed from the IPM, and its flat ground seeds the camera's road
+colour model. The ground the occupancy mask removed is not lost: the same images
+segmented without the mask (``camera_shadow``) add their own, much weaker, measured
+evidence there (road LLR +1.0 / -0.2 by day: behind a parked car the IPM smears the
+car, so only "road" readings still count).
 
-How the entries were chosen, on a tuning town (seed 5, 30 poses x day / night /
-rain, not the benchmark's seed 3), by localization R@2m of the fused BEV (the lidar
-front end was being changed in parallel, so only variants scored on the same cached
-sensor BEVs are compared with each other):
+Default tables (:class:`ContextEvidence` per context; ``(LLR+, LLR-)`` per class), from
+``.venv/bin/python eval/bench_camera.py --calibrate 5,6,7 --poses 20`` (``camera_calibration.md``):
 
-* rain: first lidar paint 0.15 / camera markings 0.5 (the textbook "trust lidar
-  intensity less"); that made the fused divider IoU 0.09 against 0.20 for the
-  lidar alone, because the simulated rain camera's glare is worse for paint than
-  the damped lidar intensity; 0.4 / 0.3 gave 0.18 (session 1; lidar paint is 0.3
-  now, see the last point).
-* night: camera weights 0.1 / 0.2 (below ``min_support``: fused = lidar) gave
-  0.30; 0.3 / 0.3 (the camera's lit ground joins the validity) 0.37; 0.5 / 0.5,
-  0.3 / 0.6 and 0.6 / 0.3 0.33 each (n = 30: one sample is 0.033). This did not
-  transfer to the benchmark town (seed 3, n = 40): night fused 0.275 vs lidar 0.375
-  (paired 2 vs 6); 0.1 / 0.2 would make the fused night equal the lidar's.
-* walkway: the camera's walkway (light achromatic ground beside the road, see
-  :mod:`bevclassic.camera.segment`) at weight 0.6 / 0.5 instead of 0 lifted the
-  fused R@2m 0.33 -> 0.37 over the 90 samples (1.0 / 1.0: the same).
-* day / rain lidar walkway and paint 1.0 / 0.5 (0.4 in rain) -> 0.3: fused R@2m over
-  the 60 day + rain samples 0.42 -> 0.45 (paired 2 right-only vs 0: not significant;
-  kept because it is the design rule: camera paint and sidewalks by day, lidar
-  geometry always). The unmasked camera alone scored 0.48 there: by day the fusion
-  does not beat the camera (it wins at night, where the camera alone finds nothing).
-  Lidar paint is not trusted less in rain than by day: the rain camera's markings
-  are worse still, and below ``min_support`` the lidar-only paint would be dropped.
+======== ================ ============== ============== ============== ============== ==============
+context  sensor           drivable_area  walkway        ped_crossing   stop_line      divider
+======== ================ ============== ============== ============== ============== ==============
+day      lidar            +1.36 / -3.19  +1.55 / -0.74  +3.90 / -0.23  +4.99 / -0.02  +3.54 / -0.47
+day      camera           +3.66 / -1.52  +3.08 / -1.48  +4.21 / -0.60  +3.56 / -0.09  +3.59 / -0.62
+night    lidar            +1.38 / -3.22  +1.55 / -0.75  +3.97 / -0.24  +3.07 / -0.00  +3.46 / -0.45
+night    camera           +0.38 / -0.41  +0.91 / -0.16  +3.99 / -0.05  +4.97 / -0.02  +3.59 / -0.12
+rain     lidar            +1.10 / -2.97  +1.50 / -0.61  +4.12 / -0.23  (too few)      +3.54 / -0.40
+rain     camera           +2.70 / -1.26  +2.93 / -0.99  +3.05 / -0.15  +3.30 / -0.03  +2.98 / -0.57
+======== ================ ============== ============== ============== ============== ==============
 
-Measured with ``eval/bench_camera.py`` (``eval/results/camera.md``, town seed 3,
-with the paired counts behind the "fused better than either" claim).
+``carpark_area``: the tuning towns have too few car parks to measure; the lidar's
+carpark reading uses its drivable values (the same flat-ground cue), the camera has
+none. ``night_rain`` is not simulated: rain lidar, night camera at half strength.
 
-Change any entry by name, e.g. ``--set segmenter.options.night.camera.divider=0.5``
-(or the bench's ``--fusion-set night.camera.divider=0.5``).
+Change any entry by name, e.g. ``--set segmenter.options.night.camera.divider=3.5,-0.1``
+(or the bench's ``--fusion-set night.camera.divider=3.5,-0.1``).
 """
 from __future__ import annotations
 
@@ -76,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from ..camera.occupancy import GroundOccupancy, ground_occupancy
+from ..camera.quality import CameraQuality, QualityConfig, camera_quality
 from ..errors import ConfigError, InputError
 from ..geometry import EgoFrame
 from ..raster import CLASSES, BEVRaster
@@ -83,47 +70,73 @@ from ..registry import register
 from ..stages import SensorInput
 from .camera import CameraOutput, CameraSegmenter
 
-__all__ = ["ClassWeights", "SensorWeights", "FusionSegmenter", "FusionOutput", "fuse_evidence",
-           "context_name"]
+__all__ = ["ClassEvidence", "ContextEvidence", "FusionSegmenter", "FusionOutput", "fuse_evidence",
+           "context_name", "likelihood_ratios"]
+
+_NONE = (0.0, 0.0)
 
 
 @dataclass(frozen=True)
-class ClassWeights:
-    """Trust in one sensor, per class (0 = ignore that sensor for the class)."""
+class ClassEvidence:
+    """What one sensor's reading is worth, per class: ``(LLR+, LLR-)`` in natural log-odds.
 
-    drivable_area: float = 1.0
-    ped_crossing: float = 1.0
-    walkway: float = 1.0
-    stop_line: float = 1.0
-    carpark_area: float = 1.0
-    divider: float = 1.0
+    ``LLR+`` is added where the sensor says the class is there (evidence 1), ``LLR-``
+    where it says it is not (evidence 0), linearly in between; ``(0, 0)`` ignores the
+    sensor for that class.
+    """
+
+    drivable_area: tuple[float, float] = _NONE
+    ped_crossing: tuple[float, float] = _NONE
+    walkway: tuple[float, float] = _NONE
+    stop_line: tuple[float, float] = _NONE
+    carpark_area: tuple[float, float] = _NONE
+    divider: tuple[float, float] = _NONE
 
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and 0.0 <= v < float("inf")):
-                raise ValueError(f"weight {f.name} must be a finite number >= 0, got {v!r}")
+            ok = isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)
+            if not ok or not all(np.isfinite(v)) or v[0] < 0 or v[1] > 0:
+                raise ValueError(f"{f.name} must be (LLR+ >= 0, LLR- <= 0), finite, got {v!r}")
 
-    def get(self, cls: str) -> float:
-        return float(getattr(self, cls, 0.0))
+    def get(self, cls: str) -> tuple[float, float]:
+        return tuple(getattr(self, cls, _NONE))
+
+    def scaled(self, k: float) -> "ClassEvidence":
+        return ClassEvidence(**{f.name: (k * getattr(self, f.name)[0], k * getattr(self, f.name)[1])
+                                for f in fields(self)})
 
 
-def _lidar(paint: float, walk: float = 1.0) -> ClassWeights:
-    return ClassWeights(drivable_area=1.0, ped_crossing=paint, walkway=walk, stop_line=paint,
-                        carpark_area=1.0, divider=paint)
+def _ev(drivable, walkway, crossing, stop, divider, carpark=_NONE) -> ClassEvidence:
+    return ClassEvidence(drivable_area=drivable, ped_crossing=crossing, walkway=walkway, stop_line=stop,
+                         carpark_area=carpark, divider=divider)
 
 
-def _camera(road: float, marks: float, walk: float = 0.0) -> ClassWeights:
-    return ClassWeights(drivable_area=road, ped_crossing=marks, walkway=walk, stop_line=marks,
-                        carpark_area=0.0, divider=marks)
+# measured on the tuning towns (see the module docstring); lidar carpark = its drivable cue
+_LIDAR_DAY = _ev((1.36, -3.19), (1.55, -0.74), (3.90, -0.23), (4.99, -0.02), (3.54, -0.47), (1.36, -3.19))
+_LIDAR_NIGHT = _ev((1.38, -3.22), (1.55, -0.75), (3.97, -0.24), (3.07, 0.0), (3.46, -0.45), (1.38, -3.22))
+_LIDAR_RAIN = _ev((1.10, -2.97), (1.50, -0.61), (4.12, -0.23), _NONE, (3.54, -0.40), (1.10, -2.97))
+_CAMERA_DAY = _ev((3.66, -1.52), (3.08, -1.48), (4.21, -0.60), (3.56, -0.09), (3.59, -0.62))
+_CAMERA_NIGHT = _ev((0.38, -0.41), (0.91, -0.16), (3.99, -0.05), (4.97, -0.02), (3.59, -0.12))
+_CAMERA_RAIN = _ev((2.70, -1.26), (2.93, -0.99), (3.05, -0.15), (3.30, -0.03), (2.98, -0.57))
+_SHADOW_DAY = _ev((1.03, -0.22), (1.83, -0.29), (3.82, -0.05), (3.11, -0.01), (4.21, -0.18))
+_SHADOW_NIGHT = _ev((0.07, -0.05), (0.64, -0.02), _NONE, _NONE, (4.75, -0.06))
+_SHADOW_RAIN = _ev((1.27, -0.44), (1.81, -0.34), (3.02, -0.08), (3.93, -0.01), (3.50, -0.26))
 
 
 @dataclass(frozen=True)
-class SensorWeights:
-    """The weight table of one context."""
+class ContextEvidence:
+    """The evidence tables of one context.
 
-    lidar: ClassWeights = field(default_factory=lambda: _lidar(0.3, 0.3))
-    camera: ClassWeights = field(default_factory=lambda: _camera(0.6, 0.5, 0.6))
+    lidar : the lidar BEV's readings.
+    camera : the lidar-masked, lidar-seeded camera BEV's readings.
+    camera_shadow : the camera segmented without the lidar mask, on the ground that the
+        mask removed (occupied cells and their shadows) only.
+    """
+
+    lidar: ClassEvidence = field(default_factory=lambda: _LIDAR_DAY)
+    camera: ClassEvidence = field(default_factory=lambda: _CAMERA_DAY)
+    camera_shadow: ClassEvidence = field(default_factory=lambda: _SHADOW_DAY)
 
 
 def context_name(context: dict | None) -> str:
@@ -133,41 +146,74 @@ def context_name(context: dict | None) -> str:
     return "night_rain" if night and rain else "night" if night else "rain" if rain else "day"
 
 
-def fuse_evidence(rasters: dict[str, BEVRaster], weights: SensorWeights, *,
-                  classes=CLASSES, min_support: float = 0.0) -> BEVRaster:
-    """Weighted per-class mean of sensor evidence over the sensors that observed each pixel.
+def likelihood_ratios(counts, *, min_positive: int = 50, min_said: int = 20) -> tuple[float, float]:
+    """``(LLR+, LLR-)`` of a binary reading from its confusion counts.
 
     Parameters
     ----------
-    rasters : {"lidar": BEVRaster, "camera": BEVRaster}, same frame; either may be absent.
-    weights : SensorWeights of the sample's context.
-    classes : output classes.
-    min_support : a class is decided at a pixel only where the summed weight of the
-        sensors observing it reaches this (a distrusted sensor alone decides nothing).
+    counts : (tp, fn, fp, tn), pixels where the sensor observed the ground and the truth is
+        known (reading = evidence >= 0.5).
+    min_positive, min_said : with fewer true pixels or fewer "present" readings than this
+        the reading is not measured and carries nothing: (0, 0).
 
     Returns
     -------
-    BEVRaster with ``valid`` = some class reaches ``min_support`` (and a non-zero weight).
+    (LLR+, LLR-), natural log, Laplace-smoothed rates, clipped to LLR+ >= 0 >= LLR-.
+    """
+    tp, fn, fp, tn = (float(x) for x in counts)
+    if tp + fn < min_positive or tp + fp < min_said:
+        return _NONE
+    tpr, fpr = (tp + 1) / (tp + fn + 2), (fp + 1) / (fp + tn + 2)
+    return (round(max(0.0, float(np.log(tpr / fpr))), 2), round(min(0.0, float(np.log((1 - tpr) / (1 - fpr)))), 2))
+
+
+def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence], *,
+                  classes=CLASSES, min_evidence: float = 0.5,
+                  quality: dict[str, np.ndarray] | None = None) -> BEVRaster:
+    """Sum of the sensors' measured log-likelihood ratios per class (module docstring).
+
+    Parameters
+    ----------
+    rasters : {name: BEVRaster}, same frame (e.g. "lidar", "camera", "camera_shadow").
+    tables : {name: ClassEvidence}; a raster without a table raises ValueError.
+    classes : output classes.
+    min_evidence : a class is decided at a pixel where ``|l_c|`` reaches this (log-odds;
+        0.5 = posterior 0.62 / 0.38 under a flat prior); the pixel is valid where some
+        class is decided.
+    quality : {name: (H, W) float in [0, 1]}, optional; scales that sensor's readings
+        per pixel (0 = that pixel of the sensor counts as unobserved).
+
+    Returns
+    -------
+    BEVRaster: evidence ``sigmoid(l_c)`` where class ``c`` is decided, 0 where it is not;
+    ``valid`` as above.
     """
     if not rasters:
         raise ValueError("fuse_evidence needs at least one sensor raster")
     frame = next(iter(rasters.values())).frame
-    num = np.zeros((len(classes),) + frame.shape, np.float32)
-    den = np.zeros_like(num)
+    logodds = np.zeros((len(classes),) + frame.shape, np.float32)
     for name, r in rasters.items():
         if r.frame != frame:
             raise ValueError(f"sensor raster {name!r} is on {r.frame}, expected {frame}")
-        table: ClassWeights = getattr(weights, name)
-        v = r.valid.astype(np.float32)
+        if name not in tables:
+            raise ValueError(f"no evidence table for sensor {name!r} (have {sorted(tables)})")
+        t = r.valid.astype(np.float32)
+        if quality is not None and name in quality:
+            q = np.asarray(quality[name], np.float32)
+            if q.shape != frame.shape:
+                raise ValueError(f"quality of {name!r} has shape {q.shape}, expected {frame.shape}")
+            t = t * np.clip(q, 0.0, 1.0)
         for i, c in enumerate(classes):
-            w = table.get(c)
-            if w <= 0 or c not in r.classes:
+            pos, neg = tables[name].get(c)
+            if (pos == 0 and neg == 0) or c not in r.classes:
                 continue
-            num[i] += w * v * r.layer(c)
-            den[i] += w * v
-    supported = (den > 0) & (den >= min_support)
-    layers = np.where(supported, num / np.maximum(den, 1e-12), 0.0).astype(np.float32)
-    valid = np.any(supported, axis=0)
+            e = np.clip(r.layer(c), 0.0, 1.0)
+            logodds[i] += t * (e * pos + (1.0 - e) * neg)
+    decided = np.abs(logodds) >= min_evidence
+    valid = np.any(decided, axis=0)
+    # an undecided class reads 0 ("not seen"), as the sensors' own rasters do, so that no
+    # class floats at 0.5 over ground where nobody had a say on it
+    layers = np.where(decided, 1.0 / (1.0 + np.exp(-logodds)), 0.0).astype(np.float32)
     return BEVRaster(layers, tuple(classes), frame, valid)
 
 
@@ -179,9 +225,11 @@ class FusionOutput:
     ----------
     bev : BEVRaster, fused.
     lidar : BEVRaster or None
-    camera : CameraOutput or None
+    camera : CameraOutput or None, the lidar-masked camera.
     occupancy : GroundOccupancy or None
-    context : str, the weight table used.
+    context : str, the evidence table used.
+    camera_quality : CameraQuality or None, the per-pixel quality that scaled the camera.
+    camera_shadow : BEVRaster or None, the unmasked camera on the ground the mask removed.
     """
 
     bev: BEVRaster
@@ -189,16 +237,19 @@ class FusionOutput:
     camera: CameraOutput | None
     occupancy: GroundOccupancy | None
     context: str
+    camera_quality: CameraQuality | None = None
+    camera_shadow: BEVRaster | None = None
 
 
 @register("segmenter", "fusion")
 class FusionSegmenter:
-    """Lidar + cameras fused per class with day/night/rain weights (lidar masks the IPM)."""
+    """Lidar + cameras fused per class as measured evidence per context (lidar masks the IPM)."""
 
     @dataclass(frozen=True)
     class Config:
-        """Weight tables per context, the two sensors' options, and how lidar helps the camera.
+        """Evidence tables per context, the two sensors' options, and how lidar helps the camera.
 
+        day, night, rain, night_rain : ContextEvidence, picked by the sample's context.
         lidar : options of the registered ``lidar`` segmenter.
         camera : options of the ``camera`` segmenter (also sets the canvas).
         occupancy_mask : remove lidar-occupied cells and their shadows from the IPM.
@@ -206,24 +257,30 @@ class FusionSegmenter:
         occupancy_min_returns : raised returns a cell needs to count as occupied for the
             IPM mask (:func:`~bevclassic.camera.occupancy.ground_occupancy`); 2 ignores the
             single floating echoes of rain.
-        min_support : summed weight needed to decide a class at a pixel: with the default
-            night table the camera alone (weights 0.1-0.2) decides nothing where the lidar
-            did not look.
+        camera_shadow : also segment the images without the lidar mask and add that
+            evidence (``camera_shadow`` table) on the ground the mask removed.
+        min_evidence : |log-odds| needed to decide a class at a pixel (see
+            :func:`fuse_evidence`); a pixel is valid where some class is decided.
+        camera_quality : scale the camera's evidence per pixel by its measured quality.
+        quality : the quality's options (:class:`~bevclassic.camera.quality.QualityConfig`).
         """
 
-        day: SensorWeights = field(default_factory=SensorWeights)
-        night: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.5), camera=_camera(0.3, 0.3)))
-        rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.3, 0.3), camera=_camera(0.5, 0.3, 0.5)))
-        night_rain: SensorWeights = field(default_factory=lambda: SensorWeights(
-            lidar=_lidar(0.4), camera=_camera(0.1, 0.2)))
+        day: ContextEvidence = field(default_factory=ContextEvidence)
+        night: ContextEvidence = field(default_factory=lambda: ContextEvidence(
+            _LIDAR_NIGHT, _CAMERA_NIGHT, _SHADOW_NIGHT))
+        rain: ContextEvidence = field(default_factory=lambda: ContextEvidence(
+            _LIDAR_RAIN, _CAMERA_RAIN, _SHADOW_RAIN))
+        night_rain: ContextEvidence = field(default_factory=lambda: ContextEvidence(
+            _LIDAR_RAIN, _CAMERA_NIGHT.scaled(0.5), _SHADOW_NIGHT.scaled(0.5)))
         lidar: dict[str, Any] = field(default_factory=dict)
         camera: CameraSegmenter.Config = field(default_factory=CameraSegmenter.Config)
         occupancy_mask: bool = True
         lidar_seed: bool = True
         occupancy_min_returns: int = 2
-        min_support: float = 0.3
+        camera_shadow: bool = True
+        min_evidence: float = 0.5
+        camera_quality: bool = True
+        quality: QualityConfig = field(default_factory=QualityConfig)
 
     def __init__(self, config: "FusionSegmenter.Config"):
         self.config = config
@@ -252,9 +309,9 @@ class FusionSegmenter:
         if not has_lidar and not has_cam:
             raise InputError("the 'fusion' segmenter needs sensors.lidar and/or sensors.cameras", key="sensors")
         ctx = context_name(inputs.context)
-        weights: SensorWeights = getattr(self.config, ctx)
+        table: ContextEvidence = getattr(self.config, ctx)
         rasters: dict[str, BEVRaster] = {}
-        lidar_bev = occ = cam = None
+        lidar_bev = occ = cam = shadow = quality = None
         if has_lidar:
             lidar_bev = self._lidar_segmenter().segment(inputs)
             if lidar_bev.frame != self.frame:
@@ -270,8 +327,26 @@ class FusionSegmenter:
             cam = self.camera.run(inputs, obstacle_height=occ.obstacle_height if use_occ else None,
                                   obstacle_bottom=occ.obstacle_bottom if use_occ else None, seed=seed)
             rasters["camera"] = cam.bev
-        bev = fuse_evidence(rasters, weights, min_support=self.config.min_support)
-        return FusionOutput(bev, lidar_bev, cam, occ, ctx)
+            max_range = self.config.camera.ipm.max_range_m
+            if self.config.camera_quality:
+                quality = camera_quality(cam.ipm, cam.images, max_range_m=max_range, config=self.config.quality)
+            if use_occ and self.config.camera_shadow:
+                plain = self.camera.run(inputs, seed=seed)
+                hidden = plain.bev.valid & ~cam.bev.valid
+                shadow = BEVRaster(np.where(hidden, plain.bev.layers, 0.0).astype(np.float32), plain.bev.classes,
+                                   plain.bev.frame, hidden)
+                rasters["camera_shadow"] = shadow
+                if self.config.camera_quality:
+                    q_plain = camera_quality(plain.ipm, plain.images, max_range_m=max_range,
+                                             config=self.config.quality)
+        qmap = None
+        if quality is not None:
+            qmap = {"camera": quality.quality}
+            if shadow is not None:
+                qmap["camera_shadow"] = q_plain.quality
+        tables = {"lidar": table.lidar, "camera": table.camera, "camera_shadow": table.camera_shadow}
+        bev = fuse_evidence(rasters, tables, min_evidence=self.config.min_evidence, quality=qmap)
+        return FusionOutput(bev, lidar_bev, cam, occ, ctx, quality, shadow)
 
 
 def _read_cloud(inputs: SensorInput):

@@ -1,0 +1,65 @@
+"""Per-pixel camera quality: the image noise estimate and the night / distance weights."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bevclassic.camera.ipm import IPMConfig, ipm_mosaic
+from bevclassic.camera.quality import QualityConfig, camera_quality, noise_sigma
+from bevclassic.camera.simulate import nuscenes_rig as sim_rig
+from bevclassic.geometry import EgoFrame
+
+FRAME = EgoFrame.square(100.0, 0.5)
+
+
+def test_noise_sigma_recovers_added_noise_despite_edges():
+    rng = np.random.default_rng(0)
+    h, w = 240, 320
+    yy, xx = np.mgrid[:h, :w]
+    scene = 0.2 + 0.5 * xx / w + 0.2 * (((xx // 40) + (yy // 40)) % 2)  # ramp + hard-edged checks
+    for sigma in (0.01, 0.03):
+        img = np.clip(scene + rng.normal(0, sigma, scene.shape), 0, 1)
+        u8 = (np.repeat(img[..., None], 3, -1) * 255 + 0.5).astype(np.uint8)
+        assert noise_sigma(u8) == pytest.approx(sigma, rel=0.15)
+    assert noise_sigma(scene) < 0.003  # a noise-free picture: only the edges respond
+    with pytest.raises(ValueError, match="too small"):
+        noise_sigma(np.zeros((2, 5)))
+
+
+def _quality(night: bool):
+    from bevclassic.camera.simulate import simulate_cameras
+    from bevclassic.synth import make_town, sample_drive_pose
+
+    town = make_town(4, size_m=300.0)
+    pose = sample_drive_pose(town, np.random.default_rng(0))
+    rig = sim_rig(scale=0.3)
+    shots = simulate_cameras(town, pose, night=night, rng=np.random.default_rng(1), rig=rig)
+    ipm = ipm_mosaic([s.image for s in shots], rig, FRAME, config=IPMConfig(fine_factor=2))
+    return camera_quality(ipm, [s.image for s in shots], max_range_m=35.0, config=QualityConfig())
+
+
+def _box(q, x0, x1, y0, y1):
+    pts = np.array([[x, y] for x in np.arange(x0, x1, 0.5) for y in np.arange(y0, y1, 0.5)])
+    rc = FRAME.rowcol(pts)
+    return q[rc[:, 0], rc[:, 1]]
+
+
+def test_quality_follows_light_and_viewing_distance():
+    day, night = _quality(False), _quality(True)
+    # measured 2026-12-13: day noise 0.006 per image, night 0.018-0.021 (the simulator's 0.035
+    # std, half clipped at black)
+    assert np.all(day.noise < 0.01) and np.all(night.noise > 0.012)
+    seen = day.quality > 0
+    near = seen & (day.distance <= 20.0)
+    far = seen & (day.distance >= 32.0)
+    assert near.sum() > 1000 and far.sum() > 100
+    assert day.quality[near].min() > 0.95           # bright, quiet, near: full trust
+    assert 0.45 <= np.median(day.quality[far]) < 0.65  # far ground: down towards far_weight 0.5
+    # night: the headlight cone ahead is trusted; the ground behind the car, which the IPM
+    # still shows (above its luminance floor) but only at the noise level, is not
+    # (measured: snr 16 ahead, 3.2 behind; quality 1.0 / 0.04)
+    seen_n = night.distance > 0
+    ahead, behind = (_box(seen_n, 5.0, 12.0, -3.0, 3.0), _box(seen_n, -15.0, -8.0, -3.0, 3.0))
+    assert ahead.sum() > 50 and behind.sum() > 50
+    assert np.median(_box(night.quality, 5.0, 12.0, -3.0, 3.0)[ahead]) > 0.8
+    assert np.median(_box(night.quality, -15.0, -8.0, -3.0, 3.0)[behind]) < 0.3
