@@ -255,7 +255,7 @@ def test_pyramid_wide_fine_search_reaches_a_truth_7m_from_its_seed(town, grid):
     q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
     (qf,) = F.query_pyramid(q, r.specs, edge_sigma_m=cfg.edge_sigma_m, resolutions=[cfg.fine_resolution])
     weights = np.array([s.weight for s in r.specs])
-    active = F.channel_variance(qf) > 1e-3
+    active = r._active(q, qf)
     pf = index.positions("fine")
     seed = pf.index_of((pose.x + 7.0, pose.y - 1.0))
     errors = {}
@@ -266,3 +266,43 @@ def test_pyramid_wide_fine_search_reaches_a_truth_7m_from_its_seed(town, grid):
         errors[reach] = math.hypot(h[2] - pose.x, h[3] - pose.y)
     assert errors[8.0] <= 1.0, f"+-8 m search ended {errors[8.0]:.2f} m from the truth"
     assert errors[4.0] >= 2.5, f"+-4 m search cannot reach 7 m, ended {errors[4.0]:.2f} m away"
+
+
+def straight_road_with_a_stop_line() -> MapRaster:
+    """An 8 m road along y = 225 m with walkways and one 0.5 m x 4 m stop line at x = 175 m:
+    every place along the road looks the same except for the stop line."""
+    size, res = 400.0, 0.5
+    n = int(size / res)
+    row = lambda y: int(round((size - y) / res))  # noqa: E731
+    col = lambda x: int(round(x / res))  # noqa: E731
+    L = {c: np.zeros((n, n), bool) for c in CLASSES}
+    L["drivable_area"][row(229):row(221), :] = True
+    L["walkway"][row(232):row(229), :] = True
+    L["walkway"][row(221):row(218), :] = True
+    L["stop_line"][row(225):row(221), col(174.5):col(175.0)] = True
+    return MapRaster(np.stack([L[c] for c in CLASSES]), CLASSES, MapFrame((0.0, 0.0, size, size), res))
+
+
+def test_pyramid_a_lone_stop_line_counts():
+    """A stop line is 0.05 % of the query disc: it must still take part in the score, since
+    it is the only thing that tells this place from the rest of the road."""
+    from bevclassic.retrieval import _features as F
+
+    town = straight_road_with_a_stop_line()
+    grid = SearchGrid((50.0, 50.0, 350.0, 350.0), 6)
+    marks = next(i for i, s in enumerate(PyramidRetriever().specs) if "stop_line" in s.classes)
+    for area, expect_used in ((1.0, True), (-1.0, False)):  # the default; the old per-pixel variance test
+        r = PyramidRetriever(PyramidRetriever.Config(min_channel_area_m2=area))
+        index = r.prepare(town.crop(grid.window), grid)
+        for x in (160.0, 190.0):  # 15 m before and after the stop line
+            pose = Pose2D(x, 223.0, 0.03)
+            q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
+            (qf,) = F.query_pyramid(q, r.specs, edge_sigma_m=r.config.edge_sigma_m,
+                                    resolutions=[r.config.fine_resolution])
+            assert bool(r._active(q, qf)[marks]) is expect_used
+            res = r.retrieve(q, index)
+            if expect_used:
+                assert res.best.cell == grid.cell_of(pose.xy) and res.best.pose.distance(pose) < 1.0
+                assert res.margin > 0.1
+            else:  # without it the road is the same everywhere: no confident answer
+                assert res.margin < 0.05
