@@ -25,7 +25,7 @@ from ..raster import CLASSES, BEVRaster, MapRaster
 
 __all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapCanvas",
            "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "channel_structure_m2",
-           "support_groups",
+           "active_channels", "support_groups",
            "apply_support", "MARKING_CLASSES", "templates", "disc_mask",
            "template_size"]
 
@@ -288,6 +288,15 @@ def channel_structure_m2(q: QueryPyramid) -> np.ndarray:
     """
     n = float(q.weight.sum())
     return channel_variance(q) * n * q.frame.resolution ** 2
+
+
+def active_channels(query: BEVRaster, specs: Sequence[ChannelSpec], *, min_area_m2: float,
+                    edge_sigma_m: float) -> np.ndarray:
+    """(K,) bool, the channels of which the query observed at least ``min_area_m2`` of
+    structure (:func:`channel_structure_m2` at the query's own resolution, so thin
+    markings are not averaged away first)."""
+    (q,) = query_pyramid(query, specs, edge_sigma_m=edge_sigma_m, resolutions=[query.resolution])
+    return channel_structure_m2(q) >= min_area_m2
 
 
 def templates(q: QueryPyramid, yaws: Sequence[float], *, resolution: float, size: int,

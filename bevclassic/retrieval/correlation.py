@@ -128,6 +128,10 @@ class CorrelationRetriever:
         marking_margin_m: float = 4.0
         #: below this fraction of observed query pixels the retrieval declines
         min_valid_fraction: float = 0.02
+        #: a channel takes part when the query observed at least this much of its structure
+        #: (:func:`~bevclassic.retrieval._features.channel_structure_m2`, m^2; as the pyramid's
+        #: option); < 0: the per-pixel variance test (> 1e-3 at ``resolution``)
+        min_channel_area_m2: float = 1.0
         max_candidates: int = 10
         headings_per_candidate: int = 3
         heading_separation_deg: float = 30.0
@@ -160,7 +164,11 @@ class CorrelationRetriever:
         cfg = self.config
         (q,) = F.query_pyramid(query, self.specs, resolutions=[cfg.resolution / cfg.supersample],
                                edge_sigma_m=cfg.edge_sigma_m)
-        active = F.channel_variance(q) > 1e-3
+        if cfg.min_channel_area_m2 < 0:
+            active = F.channel_variance(q) > 1e-3
+        else:
+            active = F.active_channels(query, self.specs, min_area_m2=cfg.min_channel_area_m2,
+                                       edge_sigma_m=cfg.edge_sigma_m)
         weights = np.array([s.weight for s in self.specs])
         size = F.template_size(cfg.resolution, cfg.radius_m)
         pos = index.positions

@@ -357,8 +357,8 @@ class PyramidRetriever:
         cfg = self.config
         if cfg.min_channel_area_m2 < 0:
             return F.channel_variance(qf) > 1e-3
-        (q0,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m, resolutions=[query.resolution])
-        return F.channel_structure_m2(q0) >= cfg.min_channel_area_m2
+        return F.active_channels(query, self.specs, min_area_m2=cfg.min_channel_area_m2,
+                                 edge_sigma_m=cfg.edge_sigma_m)
 
     def _peak_at(self, surface: np.ndarray, i: int, j: int) -> tuple[float, float]:
         """Position index of a coarse peak, sub-pixel by parabola when ``coarse_subpixel``."""
