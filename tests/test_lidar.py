@@ -143,6 +143,27 @@ def test_ground_follows_slope_and_camber():
     assert np.percentile(np.abs(plane_err), 90) > 0.2
 
 
+def test_ground_does_not_climb_onto_walls_seen_over_an_occluder():
+    # flat ground all round, except a 30 m x 10 m block to the right that a parked van hides:
+    # only a building's wall (1.9-4 m) is seen there, with no ground return in front of it
+    rng = np.random.default_rng(1)
+    n = 30000
+    r = np.sqrt(rng.uniform(4, 40 ** 2, n))
+    a = rng.uniform(-np.pi, np.pi, n)
+    x, y, z = r * np.cos(a), r * np.sin(a), rng.normal(0, 0.02, n)
+    hidden = (y < -3) & (x > -25) & (x < 5)
+    m = 6000
+    wall = np.c_[rng.uniform(-25, 5, m), rng.uniform(-14, -4, m), rng.uniform(1.9, 4.0, m)]
+    xyz = np.r_[np.c_[x, y, z][~hidden], wall]
+    probe = np.array([[0.0, -6.0], [-10.0, -8.0]])
+    old = estimate_ground(xyz, config=GroundConfig(max_slope=0.0)).height_at(probe)
+    new = estimate_ground(xyz, config=GroundConfig()).height_at(probe)
+    # without the slope bound the wall's lowest returns are taken for ground (measured 1.9 m);
+    # with it the surface next to the road stays on the road and 6 m in stays below 1 m
+    assert old[1] > 1.5, old
+    assert abs(new[0]) < 0.1 and new[1] < 1.0, new
+
+
 # --- simulated street -----------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class _Street:

@@ -43,6 +43,11 @@ class GroundConfig:
     smooth_cells: float = 1.0
     #: points within this of the surface are ground returns, metres
     ground_tol_m: float = 0.2
+    #: ground rises at most this much per metre away from the vehicle (plus ``reject_m`` per
+    #: cell): cells whose lowest points lie higher than any ground path from the vehicle could
+    #: climb are walls or car roofs seen over an occluder (a block of such cells lifts its own
+    #: smoothed neighbourhood, so the test above keeps it); 0 disables
+    max_slope: float = 0.15
     iterations: int = 3
     seed: int = 0
 
@@ -170,6 +175,43 @@ def _fill_everywhere(values: np.ndarray, have: np.ndarray, sigma: float) -> np.n
     return out
 
 
+def _reachable(low_res: np.ndarray, have: np.ndarray, n: int, origin: float, cfg: "GroundConfig",
+               origin_xy) -> np.ndarray:
+    """Cells whose ground candidate a path of bounded slope from the vehicle can reach.
+
+    ``bound`` is the highest ground a path from the cells around the sensor can have reached
+    at each cell, rising ``max_slope`` per metre (a diagonal step counts as one cell); an
+    accepted cell lower than that pins the bound to its own height, so a path follows the
+    real ground, and the bound never climbs faster than the slope (a ramp of car bodies
+    cannot lift it onto a wall). A cell is accepted when its candidate lies within
+    ``reject_m`` of the bound. Returns (n, n) bool,
+    True also where there is no candidate.
+    """
+    from scipy.ndimage import minimum_filter
+
+    centres = origin + (np.arange(n) + 0.5) * cfg.cell_m
+    cx, cy = np.meshgrid(centres, centres, indexing="ij")
+    start = np.hypot(cx - origin_xy[0], cy - origin_xy[1]) <= max(4.0, 1.5 * cfg.cell_m)
+    # the vehicle stands on the coarse plane: the paths start at cells near it on that plane
+    # (not on the roof of a car parked beside it)
+    seed = have & start & (np.abs(low_res) <= cfg.reject_m)
+    bound = np.full((n, n), np.inf)
+    if not np.any(seed):
+        return np.ones((n, n), bool)
+    bound[seed] = low_res[seed]
+    rise = cfg.max_slope * cfg.cell_m
+    vals = np.where(have, low_res, np.inf)
+    for _ in range(4 * n):
+        reach = minimum_filter(bound, size=3, mode="constant", cval=np.inf) + rise
+        accept = np.isfinite(reach) & (vals <= reach + cfg.reject_m)
+        nb = np.minimum(np.where(accept, np.minimum(vals, reach), reach), bound)
+        if np.array_equal(nb, bound):
+            break
+        bound = nb
+    reach = minimum_filter(bound, size=3, mode="constant", cval=np.inf) + rise
+    return seed | ~have | (np.isfinite(reach) & (vals <= reach + cfg.reject_m))
+
+
 def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
                     origin_xy: tuple[float, float] = (0.0, 0.0)) -> GroundModel:
     """Fit the ground surface of a sweep (ego frame, z up).
@@ -211,6 +253,10 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
     low_res, count = cell_percentile(flat, resid[band], n * n, cfg.low_percentile)
     low_res = low_res.reshape(n, n)
     have = (count.reshape(n, n) >= 2) & np.isfinite(low_res)
+    reachable = np.ones((n, n), bool)
+    if cfg.max_slope > 0 and np.any(have):
+        reachable = _reachable(low_res, have, n, origin, cfg, origin_xy)
+        have &= reachable
     if not np.any(have):
         height = np.zeros((n, n))
     else:
@@ -227,7 +273,8 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
         is_ground = np.abs(gres - surf.reshape(-1)[gx]) < cfg.ground_tol_m
         med, gcount = cell_percentile(gx[is_ground], gres[is_ground], n * n, 50.0)
         med = med.reshape(n, n)
-        support = (gcount.reshape(n, n) >= 3) & np.isfinite(med)
+        # (cells out of reach stay out: their wall points lie near the surface filled over them)
+        support = (gcount.reshape(n, n) >= 3) & np.isfinite(med) & reachable
         height = _fill_everywhere(np.where(support, med, 0.0), support, cfg.smooth_cells) \
             if np.any(support) else surf
         keep = support
