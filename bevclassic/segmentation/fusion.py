@@ -185,13 +185,14 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
 
     Returns
     -------
-    BEVRaster: evidence ``sigmoid(l_c)`` where class ``c`` is decided, 0 where it is not;
-    ``valid`` as above.
+    BEVRaster: evidence ``sigmoid(l_c)`` on valid pixels (0 for a class no sensor with a
+    table entry observed there, and 0 off the valid pixels); ``valid`` as above.
     """
     if not rasters:
         raise ValueError("fuse_evidence needs at least one sensor raster")
     frame = next(iter(rasters.values())).frame
     logodds = np.zeros((len(classes),) + frame.shape, np.float32)
+    said = np.zeros(logodds.shape, bool)  # some sensor with a table entry looked
     for name, r in rasters.items():
         if r.frame != frame:
             raise ValueError(f"sensor raster {name!r} is on {r.frame}, expected {frame}")
@@ -209,11 +210,13 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
                 continue
             e = np.clip(r.layer(c), 0.0, 1.0)
             logodds[i] += t * (e * pos + (1.0 - e) * neg)
-    decided = np.abs(logodds) >= min_evidence
-    valid = np.any(decided, axis=0)
-    # an undecided class reads 0 ("not seen"), as the sensors' own rasters do, so that no
-    # class floats at 0.5 over ground where nobody had a say on it
-    layers = np.where(decided, 1.0 / (1.0 + np.exp(-logodds)), 0.0).astype(np.float32)
+            said[i] |= t > 0
+    valid = np.any(np.abs(logodds) >= min_evidence, axis=0)
+    # on a valid pixel every class keeps its graded posterior, also a weak one (a faint
+    # "no stop line" is still 0.48, not 0.5): on towns 5-7 zeroing the undecided classes
+    # cost 14 samples against 6 won. A class that no sensor with a table entry looked at
+    # reads 0, as in the sensors' own rasters, rather than a flat 0.5.
+    layers = np.where(valid & said, 1.0 / (1.0 + np.exp(-logodds)), 0.0).astype(np.float32)
     return BEVRaster(layers, tuple(classes), frame, valid)
 
 
