@@ -49,8 +49,8 @@ FRAME = EgoFrame.square(100.0, 0.5)
 EVAL_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
 #: front-end variants of the simulated localization rows (label -> LidarBEVConfig options)
 SIM_VARIANTS = {"default": {}, "low reference": {"level_reference": "low"},
-                "session 2 default": {"markings": {"evidence": "lines"}, "reentry_factor": 1.5,
-                                      "material_labels": False}}
+                "session 2 default": {"markings": {"evidence": "lines"}, "material_labels": False,
+                                      "ground": {"max_slope": 0.0}}}
 #: front-end variants of the Argoverse 2 rows (label suffix -> LidarBEVConfig options)
 AV2_VARIANTS = {"": None, ", wide mask": {"walls_valid": True, "raised_known_m": 20.0},
                 ", low reference": {"level_reference": "low"}}
@@ -627,14 +627,18 @@ def main(argv=None) -> int:
             lines.append(f"| {cond} | {r['_n']} | " + " | ".join(f"{r[c][0]:.2f} / {r[c][1]:.2f}" for c in EVAL_CLASSES)
                          + f" | {r['_median']:.2f} / {r['_p10']:.2f} | {r['_ms']:.0f} |")
         if n_loc:
-            lines += ["", f"Localization from raw simulated sweeps, {n_loc} poses per condition (towns 11-14, "
-                          "a different draw from the one the options were tuned on); 500 m windows, truth "
+            lines += ["", f"Localization from raw simulated sweeps, {n_loc} poses per condition (towns 11-14; "
+                          "the options were tuned on towns 31-34); 500 m windows, truth "
                           "offset uniform +-200 m per axis, heading unknown; localizer defaults (pyramid "
                           "retriever + correlation aligner). *sweeps*: the current sweep and the earlier ones "
                           "5 m apart along the road behind it (`trajectory_back`), accumulated with their "
                           "relative poses. Front-end variants (`LidarBEVConfig` options): "
                           + "; ".join(f"*{k}*: `{json.dumps(v) if v else 'defaults'}`" for k, v in SIM_VARIANTS.items())
-                          + ". *observed*: mean fraction of the 100 m square in the validity mask.", "",
+                          + ". *64 beams*: the same poses seen by `SimLidarConfig.hdl64()`, dry, default front end "
+                            "only. *diagnostic: truth layers in this validity mask*: the ground-truth render at the "
+                            "true pose inside the default front end's validity mask (what perfect classes on the "
+                            "observed cells would give). *observed*: mean fraction of the 100 m square in the "
+                            "validity mask. Goal: R@2m >= 0.80.", "",
                       "| sensor | condition | front end | sweeps | samples | observed | R@1m | R@2m | R@5m | R@2m and 2 deg | BEV ms |",
                       "|---|---|---|---|---|---|---|---|---|---|---|"]
             for r in sorted(loc_rows, key=lambda r: (r["sensor"], r["condition"] != "dry", r["variant"].startswith("diag"),

@@ -80,9 +80,10 @@ class LidarBEVConfig:
     #: ... but never less than this (real returns are noisy at the 2-3 cm level), metres
     curb_hint_min_m: float = 0.06
     #: re-entering the road from raised ground needs a drop of this many curb steps ...
-    #: (1.5 until session 3: a far road return after a gap, whose threshold has grown by the
-    #: drift, then needed ~0.18 m and a road seen across a sidewalk stayed unknown)
-    reentry_factor: float = 1.0
+    #: (1.0 lets a far road return after a gap, whose threshold has grown by the drift, come
+    #: back down at ~0.12 m: measured +1 of 24 tuning poses at R@2m but drivable IoU 0.79 ->
+    #: 0.74 from false re-entries, so it stays an option)
+    reentry_factor: float = 1.5
     #: ... landing within this of the vehicle's road level, metres (inf = no check)
     reentry_tol_m: float = 0.1
     #: how fast the running surface level follows accepted returns (0..1)
