@@ -134,7 +134,7 @@ def to_markdown(rows, args, command: str, wall_s: float) -> str:
         f"Command: `{command}`",
         "",
         f"Towns: `make_town(seed, style={args.style!r})` for seeds {args.seeds} (never used for tuning; "
-        f"tuning used seeds 0-2), {args.queries} samples per seed x level. Paper protocol: 500 m "
+        f"tuning used seeds 0-5), {args.queries} samples per seed x level. Paper protocol: 500 m "
         "window, truth within +-200 m of its centre, 10 x 10 cells of 50 m, heading unknown. "
         "Query: 100 m x 100 m at 0.5 m/px rendered at the true pose, then `bevclassic.synth.corrupt`.",
         "",

@@ -30,8 +30,8 @@ Every level scores the same *active* channels: those the query observed at least
 ``min_channel_area_m2`` of (:func:`~bevclassic.retrieval._features.channel_structure_m2`).
 A per-pixel variance test, as before, switched off exactly the rarest and most
 discriminative evidence (a stop line or a few divider dashes are far below 0.1 % of a
-100 m disc): on the tuning seeds it had the crossing channel off in 90 % and the
-divider in 70 % of the queries, and several look-alikes won only because the
+100 m disc): on the tuning seeds it had the crossing channel off in 91 % and the
+divider in 68 % of the queries (now 39 % / 1 %), and several look-alikes won only because the
 marking that told them apart did not count.
 
 Grid cells holding a refined hypothesis get its fine score; the other cells get
