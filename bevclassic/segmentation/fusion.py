@@ -3,9 +3,9 @@
 The classical counterpart of the paper's learned context weights, written as a
 naive-Bayes combination whose weights are *measured*, not guessed. Each sensor
 ``s`` gives per-class evidence ``e_s,c`` in [0, 1] where it observed the ground.
-Its reading counts as a likelihood ratio: on the tuning towns (seeds 5-7, 60 poses,
-not the benchmark's town 3) a sensor that said "class c here" (``e >= 0.5``) was right
-with rate TPR and wrong with rate FPR, so its reading carries
+Its reading counts as a likelihood ratio: on the tuning towns (seeds 5-7, 20 poses x
+day / night / rain each, not the benchmark's town 3) a sensor that said "class c here"
+(``e >= 0.5``) was right with rate TPR and wrong with rate FPR, so its reading carries
 ``LLR+ = log(TPR / FPR)`` when it says present and ``LLR- = log((1 - TPR) / (1 - FPR))``
 when it says absent. The fused log-odds of class ``c`` (flat prior) is::
 
@@ -14,38 +14,44 @@ when it says absent. The fused log-odds of class ``c`` (flat prior) is::
 over the sensors that observed the pixel, with ``q_s`` in [0, 1] the pixel's quality
 (1 for the lidar; for the cameras the signal-to-noise and viewing distance measured
 from the images, :mod:`bevclassic.camera.quality`). A class is *decided* where
-``|l_c| >= min_evidence``; a pixel is valid where some class is decided. So:
+``|l_c| >= min_evidence``; a pixel is valid where some class is decided, and there every
+class keeps its graded posterior ``sigmoid(l_c)``. So:
 
 * where one sensor alone observed, its evidence stands (at its measured strength);
 * a confident reading is not diluted by an uncertain one (a near-zero LLR adds ~0);
 * a sensor whose readings carry no information in this context (the camera at night:
-  drivable LLR +0.38 / -0.41) decides nothing alone, and the fused BEV falls back to
+  drivable LLR +0.34 / -0.38) decides nothing alone, and the fused BEV falls back to
   the lidar there, while its lit, noise-free pixels still add their paint;
-* disagreements are settled by strength: by day the lidar's "not road" (-3.2) beats
-  the camera's "road" (+3.7) only barely, and the camera's "not road" (-1.5) beats
-  the lidar's "road" (+1.4), which over-calls road onto flat verges (FPR 0.25).
+* disagreements are settled by strength: by day the lidar's "not road" (-3.05) and the
+  camera's "road" (+3.66) nearly cancel, and the camera's "not road" (-1.55) beats the
+  lidar's "road" (+1.20), which over-calls road onto flat verges (FPR 0.29).
 
 The lidar also helps the camera *before* fusion: its occupied cells (and their
 shadows) are removed from the IPM, and its flat ground seeds the camera's road
 colour model. The ground the occupancy mask removed is not lost: the same images
 segmented without the mask (``camera_shadow``) add their own, much weaker, measured
-evidence there (road LLR +1.0 / -0.2 by day: behind a parked car the IPM smears the
-car, so only "road" readings still count).
+evidence there (road LLR +1.17 / -0.14 by day: behind a parked car the IPM smears
+the car, so only "road" readings still count).
 
 Default tables (:class:`ContextEvidence` per context; ``(LLR+, LLR-)`` per class), from
 ``.venv/bin/python eval/bench_camera.py --calibrate 5,6,7 --poses 20`` (``camera_calibration.md``):
 
-======== ================ ============== ============== ============== ============== ==============
-context  sensor           drivable_area  walkway        ped_crossing   stop_line      divider
-======== ================ ============== ============== ============== ============== ==============
-day      lidar            +1.36 / -3.19  +1.55 / -0.74  +3.90 / -0.23  +4.99 / -0.02  +3.54 / -0.47
-day      camera           +3.66 / -1.52  +3.08 / -1.48  +4.21 / -0.60  +3.56 / -0.09  +3.59 / -0.62
-night    lidar            +1.38 / -3.22  +1.55 / -0.75  +3.97 / -0.24  +3.07 / -0.00  +3.46 / -0.45
-night    camera           +0.38 / -0.41  +0.91 / -0.16  +3.99 / -0.05  +4.97 / -0.02  +3.59 / -0.12
-rain     lidar            +1.10 / -2.97  +1.50 / -0.61  +4.12 / -0.23  (too few)      +3.54 / -0.40
-rain     camera           +2.70 / -1.26  +2.93 / -0.99  +3.05 / -0.15  +3.30 / -0.03  +2.98 / -0.57
-======== ================ ============== ============== ============== ============== ==============
+======== ============= ============== ============== ============== ============== ==============
+context  input         drivable_area  walkway        ped_crossing   stop_line      divider
+======== ============= ============== ============== ============== ============== ==============
+day      lidar         +1.20 / -3.05  +1.62 / -0.68  +4.31 / -0.20  +5.48 / -0.03  +3.88 / -0.47
+day      camera        +3.66 / -1.55  +3.08 / -1.49  +4.20 / -0.61  +3.54 / -0.09  +3.58 / -0.63
+day      camera_shadow +1.17 / -0.14  +1.93 / -0.33  +3.54 / -0.05  +2.96 / -0.01  +4.09 / -0.18
+night    lidar         +1.21 / -3.06  +1.63 / -0.68  +4.37 / -0.20  +5.34 / -0.03  +3.86 / -0.45
+night    camera        +0.34 / -0.38  +0.90 / -0.16  +4.07 / -0.05  +4.82 / -0.02  +3.57 / -0.11
+night    camera_shadow (too few)      +0.85 / -0.06  (too few)      (too few)      +4.92 / -0.07
+rain     lidar         +1.02 / -2.90  +1.58 / -0.57  +4.52 / -0.20  (too few)      +3.90 / -0.38
+rain     camera        +2.70 / -1.30  +2.93 / -0.99  +3.04 / -0.15  +3.30 / -0.03  +2.98 / -0.57
+rain     camera_shadow +1.63 / -0.38  +1.72 / -0.44  +2.96 / -0.07  +3.74 / -0.01  +3.60 / -0.25
+======== ============= ============== ============== ============== ============== ==============
 
+Measured on the lidar front end of tree 207c9a9 (the lidar owner changes it in parallel;
+re-run the command above when it settles: the fusion only needs its tables to match).
 ``carpark_area``: the tuning towns have too few car parks to measure; the lidar's
 carpark reading uses its drivable values (the same flat-ground cue), the camera has
 none. ``night_rain`` is not simulated: rain lidar, night camera at half strength.
@@ -113,15 +119,15 @@ def _ev(drivable, walkway, crossing, stop, divider, carpark=_NONE) -> ClassEvide
 
 
 # measured on the tuning towns (see the module docstring); lidar carpark = its drivable cue
-_LIDAR_DAY = _ev((1.36, -3.19), (1.55, -0.74), (3.90, -0.23), (4.99, -0.02), (3.54, -0.47), (1.36, -3.19))
-_LIDAR_NIGHT = _ev((1.38, -3.22), (1.55, -0.75), (3.97, -0.24), (3.07, 0.0), (3.46, -0.45), (1.38, -3.22))
-_LIDAR_RAIN = _ev((1.10, -2.97), (1.50, -0.61), (4.12, -0.23), _NONE, (3.54, -0.40), (1.10, -2.97))
-_CAMERA_DAY = _ev((3.66, -1.52), (3.08, -1.48), (4.21, -0.60), (3.56, -0.09), (3.59, -0.62))
-_CAMERA_NIGHT = _ev((0.38, -0.41), (0.91, -0.16), (3.99, -0.05), (4.97, -0.02), (3.59, -0.12))
-_CAMERA_RAIN = _ev((2.70, -1.26), (2.93, -0.99), (3.05, -0.15), (3.30, -0.03), (2.98, -0.57))
-_SHADOW_DAY = _ev((1.03, -0.22), (1.83, -0.29), (3.82, -0.05), (3.11, -0.01), (4.21, -0.18))
-_SHADOW_NIGHT = _ev((0.07, -0.05), (0.64, -0.02), _NONE, _NONE, (4.75, -0.06))
-_SHADOW_RAIN = _ev((1.27, -0.44), (1.81, -0.34), (3.02, -0.08), (3.93, -0.01), (3.50, -0.26))
+_LIDAR_DAY = _ev((1.20, -3.05), (1.62, -0.68), (4.31, -0.20), (5.48, -0.03), (3.88, -0.47), (1.20, -3.05))
+_LIDAR_NIGHT = _ev((1.21, -3.06), (1.63, -0.68), (4.37, -0.20), (5.34, -0.03), (3.86, -0.45), (1.21, -3.06))
+_LIDAR_RAIN = _ev((1.02, -2.90), (1.58, -0.57), (4.52, -0.20), _NONE, (3.90, -0.38), (1.02, -2.90))
+_CAMERA_DAY = _ev((3.66, -1.55), (3.08, -1.49), (4.20, -0.61), (3.54, -0.09), (3.58, -0.63))
+_CAMERA_NIGHT = _ev((0.34, -0.38), (0.90, -0.16), (4.07, -0.05), (4.82, -0.02), (3.57, -0.11))
+_CAMERA_RAIN = _ev((2.70, -1.30), (2.93, -0.99), (3.04, -0.15), (3.30, -0.03), (2.98, -0.57))
+_SHADOW_DAY = _ev((1.17, -0.14), (1.93, -0.33), (3.54, -0.05), (2.96, -0.01), (4.09, -0.18))
+_SHADOW_NIGHT = _ev(_NONE, (0.85, -0.06), _NONE, _NONE, (4.92, -0.07))
+_SHADOW_RAIN = _ev((1.63, -0.38), (1.72, -0.44), (2.96, -0.07), (3.74, -0.01), (3.60, -0.25))
 
 
 @dataclass(frozen=True)
