@@ -405,7 +405,9 @@ def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool, w
               "unions), judged on the pixels the fused BEV observed (a sensor's unobserved pixels count",
               "as 'absent', so the camera's 35 m range costs it recall). 'camera' is the camera-only",
               "segmenter (no lidar masking or seed); the fused BEV uses the lidar-masked, lidar-seeded",
-              "camera. 'observed' = mean valid pixels per sample (of 40,000).", ""]
+              "camera (and the unmasked one on the ground the mask removed). Fused evidence is graded",
+              "(a posterior), so a weak 'yes' counts at the 0.5 cut. 'observed' = mean valid pixels",
+              "per sample (of 40,000).", ""]
     head = "| context | BEV | " + " | ".join(EVAL_CLASSES) + " | mean | observed |"
     lines += [head, "|" + "---|" * (len(EVAL_CLASSES) + 4)]
     for ctx in CONTEXTS:
