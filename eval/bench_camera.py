@@ -3,12 +3,16 @@
 Writes ``eval/results/camera.md`` and the pictures under ``eval/camera/``.
 
     .venv/bin/python eval/bench_camera.py [--poses 30] [--town-seed 3] [--workers 2]
+    .venv/bin/python eval/bench_camera.py --calibrate 5,6,7 --poses 20   # the fusion's evidence tables
 
 Real data (nuScenes keyframe in ``$BEVCLASSIC_DATA/nuscenes-onenorth-0061``):
 lidar -> camera projection check, each camera's IPM and the blended mosaic, and the
 road-surface IoU of camera / lidar / fused BEVs against the drivable-area map at the
 ground-truth pose. Simulated: per-class IoU of lidar-only, camera-only and fused
 BEVs per context (day, night, rain), the same poses rendered in every context.
+``--calibrate`` instead measures, on tuning towns, what each fused input's "present" /
+"absent" reading is worth (the ``FusionSegmenter.Config`` tables) and writes
+``eval/results/camera_calibration.md``.
 """
 from __future__ import annotations
 
@@ -400,6 +404,7 @@ def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool, w
             t = getattr(w, name)
             lines.append(f"| {ctx} | {name} | " + " | ".join(f"{t.get(c)[0]:+.2f} / {t.get(c)[1]:+.2f}"
                                                               for c in TABLE_CLASSES) + " |")
+    lines += [""] + ["Fusion rule: per class, the sum of the inputs' `LLR+` (where the input says present) or", '`LLR-` (absent), linear in its evidence. The camera inputs are scaled per pixel by a quality', "measured from the images (signal-to-noise over each image's own noise estimate, and viewing", 'distance). A pixel is valid where some class reaches |log-odds| >= min_evidence, and the fused', "evidence there is the posterior (flat prior). So the night camera's road (+0.34 / -0.38) alone", 'decides nothing, and the night BEV falls back to the lidar. See `camera_notes.md`, round 3.']
     lines += ["", "### Per-class IoU", "",
               "IoU per class (evidence >= 0.5), pooled over the poses (sum of intersections / sum of",
               "unions), judged on the pixels the fused BEV observed (a sensor's unobserved pixels count",
@@ -478,7 +483,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="process pool size for the simulated part")
     ap.add_argument("--frames", type=int, default=1, help="lidar sweeps accumulated per sample")
     ap.add_argument("--fusion-set", action="append", default=[], metavar="KEY=VALUE",
-                    help="fusion segmenter option, e.g. --fusion-set night.camera.divider=0.3")
+                    help="fusion segmenter option, e.g. --fusion-set night.camera.divider=3.5,-0.1 (LLR+, LLR-)")
     ap.add_argument("--set", dest="localizer_set", action="append", default=[], metavar="KEY=VALUE",
                     help="localizer override on top of the fast preset, e.g. --set retriever.options.peaks=20")
     ap.add_argument("--out", default=None)

@@ -89,7 +89,7 @@ def bev_arguments(parser) -> None:
     """Options of the camera section of ``bevclassic bev``."""
     parser.add_argument("--camera-set", action="append", default=[], metavar="KEY=VALUE",
                         help="fusion/camera segmenter option, e.g. --camera-set camera.ipm.max_range_m=30 "
-                             "or --camera-set night.camera.divider=0.5 (repeatable)")
+                             "or --camera-set night.camera.divider=3.5,-0.1 (LLR+, LLR-; repeatable)")
     parser.add_argument("--camera-size", type=int, default=400, help="camera panel size in pixels")
 
 
