@@ -176,10 +176,10 @@ def test_camera_panels_for_bev_command(simulated_sample, tmp_path):
 
     inputs, _, _ = simulated_sample
     out = create("segmenter", "fusion").run(inputs)
-    pics = camera_panels(out.camera, lidar=out.lidar, fused=out.bev, size=200)
+    pics = camera_panels(out.camera, lidar=out.lidar, fused=out.bev, quality=out.camera_quality, size=200)
     names = [c["name"] for c in inputs.sensors["cameras"]]
     assert set(f"ipm_{n}" for n in names) <= set(pics)
-    for key in ("ipm_blend", "tophat", "camera_bev", "lidar_bev", "fused_bev", "side_by_side"):
+    for key in ("ipm_blend", "tophat", "camera_bev", "lidar_bev", "fused_bev", "camera_quality", "side_by_side"):
         assert pics[key].dtype == np.uint8 and pics[key].shape[2] == 3, key
     assert pics["side_by_side"].shape[1] == 4 * (200 + 4)  # blend | camera | lidar | fused
     files = bev_panels(inputs, tmp_path, args=None)

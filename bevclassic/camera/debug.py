@@ -1,7 +1,7 @@
 """Pictures of the camera stage, and the hooks ``bevclassic bev`` calls for camera panels.
 
 :func:`camera_panels` returns named RGB pictures (each camera's IPM, the blended
-mosaic, the top-hat response, the camera / lidar / fused BEVs, and one
+mosaic, the top-hat response, the camera / lidar / fused BEVs, the camera quality, and one
 side-by-side strip); :func:`bev_arguments` and :func:`bev_panels` are the hooks
 the lidar engineer's ``bevclassic bev`` command looks up on :mod:`bevclassic.camera`.
 """
@@ -15,6 +15,7 @@ import numpy as np
 if TYPE_CHECKING:  # pragma: no cover
     from ..raster import BEVRaster
     from ..segmentation.camera import CameraOutput
+    from .quality import CameraQuality
 
 __all__ = ["camera_panels", "bev_arguments", "bev_panels"]
 
@@ -45,19 +46,22 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 
 def camera_panels(camera: "CameraOutput", *, lidar: "BEVRaster | None" = None,
-                  fused: "BEVRaster | None" = None, size: int = 400) -> dict[str, np.ndarray]:
+                  fused: "BEVRaster | None" = None, quality: "CameraQuality | None" = None,
+                  size: int = 400) -> dict[str, np.ndarray]:
     """Named RGB pictures of one sample's camera stage.
 
     Parameters
     ----------
     camera : CameraOutput (from ``CameraSegmenter.run`` or ``FusionSegmenter.run().camera``)
     lidar, fused : BEVRaster, optional; added as panels when given.
+    quality : CameraQuality, optional; the fusion's per-pixel camera quality (grey = trust
+        0 to 1, blue = unobserved) as the ``camera_quality`` panel.
     size : longest side of each panel in pixels.
 
     Returns
     -------
     dict name -> (h, w, 3) uint8 RGB: ``ipm_<CAMERA>`` per camera, ``ipm_blend``,
-    ``tophat``, ``camera_bev``, ``lidar_bev``, ``fused_bev`` (when given) and
+    ``tophat``, ``camera_bev``, ``lidar_bev``, ``fused_bev``, ``camera_quality`` (when given) and
     ``side_by_side`` (blend | camera | lidar | fused).
     """
     from ..viz import colorize
@@ -79,6 +83,11 @@ def camera_panels(camera: "CameraOutput", *, lidar: "BEVRaster | None" = None,
             continue
         out[name] = _label(_fit(colorize(b.layers, b.classes, b.valid), size), name.replace("_bev", ""))
         strip.append(out[name])
+    if quality is not None:
+        g = (np.clip(quality.quality, 0, 1) * 255).astype(np.uint8)
+        q_img = np.repeat(g[..., None], 3, -1)
+        q_img[quality.distance <= 0] = UNSEEN
+        out["camera_quality"] = _label(_fit(q_img, size), "camera quality")
     h = max(p.shape[0] for p in strip)
     strip = [np.pad(p, ((0, h - p.shape[0]), (2, 2), (0, 0))) for p in strip]
     out["side_by_side"] = np.concatenate(strip, 1)
@@ -108,7 +117,7 @@ def bev_panels(inputs, out, *, lidar=None, args=None) -> list[Path]:
     overrides = parse_overrides(getattr(args, "camera_set", []) if args is not None else [])
     seg = create("segmenter", "fusion", overrides)
     res = seg.run(inputs)
-    pics = camera_panels(res.camera, lidar=res.lidar, fused=res.bev,
+    pics = camera_panels(res.camera, lidar=res.lidar, fused=res.bev, quality=res.camera_quality,
                          size=getattr(args, "camera_size", 400) if args is not None else 400)
     out = Path(out)
     files = []
