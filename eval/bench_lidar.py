@@ -496,56 +496,99 @@ def bench_nuscenes(bev_options: dict | None = None):
 
 #: the "Reading the numbers" section (``--notes-only`` rewrites it into an existing table)
 NOTES = [
-    "The validity mask is deliberately conservative: only cells the polar march can vouch for (road "
-    "between returns on the same level, raised ground near its curb, obstacle feet) are valid; long "
-    "ambiguous gaps between sparse rings, shadows and ground after unexplained level jumps are unknown. "
-    "IoU *valid* is therefore close to the precision of the drivable layer; IoU *full* shows how much of "
-    "the 100 m square a single sweep can cover at all. The IoU table is a different pose draw from the "
-    "previous table (that one shared its random stream with the localization windows): 0.84 dry here, "
-    "0.81 there, same single-sweep code.",
-    "Simulated localization misses the R@2m >= 0.8 goal. On 40 paired poses (towns 11-14; the options "
-    "were tuned on towns 31-34) the default front end gives R@2m 0.28 / 0.33 / 0.42 with 1 / 2 / 4 "
-    "sweeps dry and 0.28 / 0.30 / 0.42 in rain; *low reference + walls* 0.33 / 0.45 / 0.50 dry and "
-    "0.30 / 0.35 / 0.47 in rain. With n = 40 one sample is 0.025 and the 95 % interval at 0.4 is about "
-    "+-0.15, so only the 1 -> 4 sweep gain (+0.14..0.17 in all four rows) is clearly real; the variant "
-    "is better in 5 of 6 rows but each by less than the interval. The diagnostic rows bound what better "
-    "classes could give: the ground truth inside the same validity masks localizes 0.70 / 0.78 / 0.75, "
-    "so even perfect classes on the observed 13-21 % of the square stay under 0.8 (coverage) and the "
-    "lidar's class errors cost another 0.25-0.4, split between markings (divider IoU 0.24, stop lines ~0) "
-    "and drivable/walkway errors: on the tuning draw (24 poses, 4 sweeps) true markings on top of the "
-    "lidar's drivable/walkway localize 0.58-0.67, the lidar 0.33-0.42, all truth 0.79-0.83. Localizer "
-    "class weights (retriever walkway 0.3 / divider 0.4, or aligner walkway 0.3 / divider 0.5) moved "
-    "R@2m by <= 3 of 48 tuning poses: no preset change is recommended from this.",
-    "Accumulation (`accumulation=per_sweep`, the default now): every sweep is moved back into its own "
-    "ego frame and gets its own ground surface, curbs, lane level and ring order; the BEVs are warped "
-    "into the current frame and their class evidence averaged with weights 1/(1 + range/15 m). The "
-    "merged-cloud front end (`accumulation=merged`) measured its lane level in the current frame's axes "
-    "and ordered rings around the current origin, which made drivable IoU fall with every earlier sweep "
-    "(tuning draw, 4 sweeps: 0.66 merged, 0.80 per sweep, single sweeps 0.80-0.87) and R@2m 0.33 -> 0.42 "
-    "(24 poses). On AV2 the two sweeps are only 7 cm apart (the vehicle is nearly stopped): 2-sweep "
-    "drivable IoU 0.88 / 0.91 (merged, previous table) -> 0.93 / 0.93, but they add only 6 % of observed area.",
-    "*low reference* (`level_reference=low`): the road level is measured against the smooth ground "
-    "surface plus the lowest residual to it within 8 m, instead of the smooth surface alone. Next to a "
-    "wide raised lot the smooth surface sits halfway up the step, so a 0.13 m curb into a lot read as "
-    "0.06 m and the march filled the lot as road (the red fans off the road in the simulated overlays; "
-    "on a tuning draw 76 m2 of false road per sweep on unlabelled ground). It helps the simulated rows "
-    "and AV2 (IoU valid 0.94 -> 0.96) but costs nuScenes 0.87 -> 0.72 (precision 0.80): there the lowest "
-    "surface within 8 m is not the road but ground beside it that lies lower (a verge or drain; traced "
-    "along one ray: the lane at +0.09, the carriageway beside it read +0.19..0.26 and was called raised, "
-    "ground 15-22 m out at +0.02..0.06 was called road), so it stays an option. A first version (the plain minimum of the ground, slope offset added "
-    "back) lost the "
-    "crossfall of the nuScenes road (the lane rose 0.13 m within 3 m of the car and was called raised).",
-    "Argoverse 2: the new diagnostic row *map drivable_area only (no markings)* seen through this sweep's "
-    "validity mask fails like the lidar itself (0/5, median 155 m; with the wide mask, +23 % observed area "
-    "from walls and raised ground up to 20 m behind the curb, 0/5 at a median 39 m with the heading right), "
-    "while the map *with* its markings inside the same masks localizes 5/5 within 0.1 m. Drivable evidence "
-    "alone cannot localize on this street grid from what these sweeps observe, and they carry no paint "
-    "signal (profile below), so the real-data goal (<= 2 m, <= 2 deg) cannot be met from this data "
-    "with 1 or 2 sweeps (two sweeps 0.1 s and 7 cm apart add no view).",
-    "Markings in simulation: edge lines (paint along the curb) are not called dividers (the map classes "
-    "do not count them), a crossing needs paint >= 2.5 m wide, and a divider segment may bridge 12 m "
-    "between rings if >= 25 % of the observed cells along it are paint. Stop lines (0.4 m bars) stay ~0: "
-    "a 32-beam ring crosses a bar a few metres ahead in a handful of returns at most.",
+    "**Which set-up meets R@2m >= 0.80 (simulated, 40 held-out poses, towns 11-14):** only the 64-beam "
+    "sensor (`SimLidarConfig.hdl64()`, Argoverse 2 like) with 4 or 8 accumulated sweeps: 0.82 / 0.82 "
+    "(dry; 1 / 2 sweeps 0.65 / 0.75; rain was not run for 64 beams). The 32-beam car misses at every "
+    "sweep count: the default front end gives 0.42 / 0.45 / 0.57 / 0.65 for 1 / 2 / 4 / 8 sweeps dry and "
+    "0.42 / 0.42 / 0.47 / 0.60 in rain; the *low reference* option 0.42 / 0.53 / 0.60 / 0.72 dry and "
+    "0.38 / 0.50 / 0.53 / 0.62 in rain. With n = 40 one pose is 0.025 and the 95 % interval at 0.6 is "
+    "about +-0.15.",
+    "**Ceiling (diagnostic rows):** the ground truth inside the default front end's validity mask "
+    "localizes 0.72 / 0.80 / 0.85 / 0.90 with 32 beams and 0.85 / 0.85 / 0.90 / 0.90 with 64 beams. So "
+    "with 32 beams the observed area (0.14-0.28 of the square) allows 0.80 from 2 sweeps on, and the "
+    "remaining loss is the front end's classes: 0.25-0.35 below the ceiling with 32 beams and only "
+    "0.08-0.20 with 64 (denser rings: fewer gaps to guess across). On the tuning draw (towns 31-34, 24 "
+    "poses) the same diagnostic was 0.58 / 0.62 / 0.79 / 0.83 and 0.75 / 0.75 / 0.88 / 0.92: the pose "
+    "draw moves it by ~0.1.",
+    "**Before / after (same poses, same windows):** *session 2 default* is the front end as it was "
+    "committed at the start of this session: 0.38 / 0.40 / 0.40 / 0.62 dry and 0.38 / 0.40 / 0.40 / 0.55 "
+    "in rain, against 0.42 / 0.45 / 0.57 / 0.65 and 0.42 / 0.42 / 0.47 / 0.60 now (the session-2 table, a "
+    "different draw with 1 / 2 / 4 sweeps only, had 0.28 / 0.33 / 0.42). The default changed in three "
+    "ways, each measured on the tuning towns 31-34 (24 poses, R@2m with 1 / 4 sweeps unless stated):",
+    "(1) *Material labels* (`material_labels`, new, on): the march's own road returns and its walkway "
+    "returns within 2 m of the road calibrate, per sweep, the log of the per-laser normalized intensity "
+    "of asphalt and of walkway (median, each return averaged with its 5 ring neighbours); raised returns "
+    "more than 6 m from the road calibrate 'other ground'. Where walkway is at least x1.5 brighter than "
+    "asphalt (the gate), ground cells the march left unknown are labelled road (asphalt at road level), "
+    "walkway or other ground (observed, no class), and the march's walkway that looks like other ground "
+    "is dropped. In the synthetic towns (asphalt 9, walkway concrete 22, verge 15) on one sweep: road "
+    "labels 758 of 780 on the true road, walkway 484 of 579, other 791 of 887. Tuning (both pairs with "
+    "re-entry 1.0): 0.42 / 0.46 -> 0.50 / 0.54 (smooth reference), 0.46 / 0.62 -> 0.62 / 0.62 (low "
+    "reference). This is the honest "
+    "answer to 'known-negative evidence': a cell is observed non-road when its own returns say what it "
+    "is. Walls as observed non-road (`walls_valid`) gave nothing on top (0.58 / 0.62 vs 0.62 / 0.62), and "
+    "free space (rays passing low over a cell before hitting something) carries no class: every map "
+    "class is a ground surface, so 'no obstacle here' does not tell road from walkway from verge.",
+    "(2) *Expected marking evidence* (`markings.evidence=expected`, new default): a divider segment's "
+    "cells hold 1 on paint returns, 0 on asphalt returns and, where no return fell, the fraction of its "
+    "observed cells that are paint (a 3 m / 6 m dash ~0.35-0.4); a crossing likewise (its stripes ~0.5). "
+    "The old `lines` drew every accepted segment as solid paint and every crossing as a solid patch, "
+    "claiming paint in the gaps of dashes and stripes nobody saw (the map has 0.5 m lines and 0.5 m "
+    "stripes every 1.1 m). Tuning: 0.38 / 0.50 -> 0.38 / 0.54. Divider IoU valid 0.24 -> 0.27, "
+    "ped_crossing 0.15 -> 0.17.",
+    "(3) *Ground slope bound* (`ground.max_slope=0.15`, new): a ground cell must be reachable from the "
+    "vehicle by a path rising at most 15 % (plus the 0.25 m rejection). A parked van beside the car hid "
+    "all ground to its right and the wall behind it (1.9-4 m) became the ground surface, so the lane level "
+    "read -0.45 m and the whole street was called raised (now -0.04 m). Tuning: 4 sweeps 0.54 -> 0.62 "
+    "(with re-entry 1.0), 8 sweeps 0.62 -> 0.58 (one pose); AV2 sweep 360032000 drivable IoU 0.91 -> 0.93.",
+    "**Why simulated markings are weak although the paint is bright:** not the intensity normalisation. "
+    "On 12 tuning sweeps, of the true divider cells inside the mask only 27 % (366 of 1352) have a ground "
+    "return at all, and 91 % of those (332) are found as paint; stop lines 22 of 26 seen cells. The limit "
+    "is the ring spacing (a 32-beam ring crosses a lengthwise line once; rings are 1.5-16 m apart between "
+    "10 and 45 m) and the 0.5 m raster of 1-pixel lines: of the divider cells the detector calls >= 0.5, "
+    "43 % lie on a true divider cell and 77 % within +-1 cell, so one cell of offset halves the IoU. "
+    "Stop lines stay ~0: the transverse-bar rule needs a ring to run along the 0.5 m bar, which it rarely "
+    "does.",
+    "**Walkway** (IoU valid 0.46, unchanged): the synthetic sidewalk is 0.15 m up, the verge behind it "
+    "0.12 m: geometry cannot separate them, so the march's walkway runs 6 m behind the curb; material "
+    "takes part of the verge off (on the test street 444 -> 307 cells) but single returns of verge and "
+    "concrete overlap (log intensity 10-90 %: 0.31-0.63 vs 0.55-0.90 after ring smoothing).",
+    "**Drivable:** IoU valid 0.82 dry / 0.77 rain (was 0.84 / 0.78; goal >= 0.8 dry still met), 64 beams "
+    "0.89 / 0.86. Material road labels add observed road far from the car at ~5-15 % false cells "
+    "(one junction sweep: 195-290 of ~1700), which costs ~0.01-0.02 of IoU and gains coverage. The "
+    "accumulated BEVs are less clean than single sweeps (tuning, same poses: drivable IoU 0.70 at 1 sweep, "
+    "0.58 at 8) because "
+    "each earlier sweep adds its own far-range errors; fusing by the nearest observer "
+    "(`fusion=nearest`, new option) instead of the range-weighted mean was +1 pose at 4 sweeps and -2 "
+    "at 8, so the mean stays.",
+    "**Options measured and left off:** *low reference* (`level_reference=low`) is the best 32-beam row "
+    "here (8 sweeps 0.72 dry) but costs the real nuScenes keyframe 0.88 -> 0.73 drivable IoU (precision "
+    "0.80; the lowest ground within 8 m there is a verge or drain beside a cambered road); a percentile "
+    "instead of the minimum (20th / 35th: nuScenes 0.78 / 0.79) and a clip of the reference to 4-10 cm "
+    "below the smooth surface (nuScenes 0.85, but the simulated gain gone) did not fix that, so they were "
+    "not kept. `reentry_factor=1.0` (a road return seen across a sidewalk after a long gap re-enters the "
+    "road at one curb step instead of 1.5) was +1 of 24 tuning poses at R@2m but drivable IoU 0.79 -> "
+    "0.74, so it stays 1.5.",
+    "**Accumulation** (`accumulation=per_sweep`): every sweep is moved back into its own ego frame and "
+    "gets its own ground surface, curbs, lane level, ring order and material calibration; the BEVs are "
+    "warped into the current frame and their class evidence averaged with weights 1/(1 + range/15 m). "
+    "Warping is exact: a single earlier sweep warped into the current frame scores the same drivable IoU "
+    "as in its own frame (tuning, 8 poses: 0.75 / 0.70 / 0.70 warped vs 0.74 / 0.70 / 0.70 own).",
+    "**Time:** BEV 149 / 298 / 598 / 1199 ms per query for 1 / 2 / 4 / 8 sweeps (32 beams, one core, "
+    "~150 ms per sweep; 64 beams 281 ms for one sweep, ~330 ms per sweep accumulated); the localizer "
+    "(retrieval + alignment) took 280-360 ms CPU per query on 4 simulated single-sweep queries (after a "
+    "first 650 ms one), so a single-sweep query is ~0.45-0.5 s, 8 sweeps ~1.5 s (the BEV dominates).",
+    "**Argoverse 2:** the material gate passes on sweep 259836000 (its walkway returns are x1.9 "
+    "brighter than its asphalt), which adds ~100 m2 of observed area at a cost in drivable IoU valid "
+    "(0.94 -> 0.91, precision 0.98 -> 0.95: road-level, asphalt-like cells beyond the mapped drivable "
+    "area); on sweep 360032000 it passed only without the slope bound (IoU 0.91); with the bound the "
+    "march's labels change, the gate fails and the IoU is 0.93 as in session 2; 2 sweeps 0.90. "
+    "Localization stays 0/5 for every input. The diagnostic *map drivable_area only inside this sweep's "
+    "validity mask* now lands with the right heading 38 m off (was 155 m, 178 deg) because the mask is "
+    "wider, still 0/5, while the map *with* its markings inside the same mask is 5/5 within 0.1 m: "
+    "drivable evidence alone cannot localize on this street grid from what these sweeps see, and they "
+    "carry no paint signal (profile below), so the real-data goal (<= 2 m, <= 2 deg) cannot be met from "
+    "this data with 1 or 2 sweeps (two sweeps 0.1 s and 7 cm apart add no view).",
     "Argoverse 2 paint: lane paint is not brighter than asphalt in these sweeps. The profile table "
     "(ground returns by distance to the mapped painted boundaries, full 6-DoF pose, 3D polylines) shows no "
     "bright band on SOLID_YELLOW lines (mean 5.3 on the line vs 5.0-5.9 beside it, < 1 % of returns >= 3x "
@@ -553,6 +596,8 @@ NOTES = [
     "gutter/curb face is as bright); the pictures `av2_intensity_*.png` show bright returns only at the "
     "road edges. Without markings the drivable corridor of a straight street in a regular grid matches "
     "the next block (~170-180 m along the street) as well as the true one.",
+    "nuScenes: the material gate does not pass on this keyframe (drivable IoU valid 0.88, was 0.87; the "
+    "slope bound changed it by 0.01).",
     "Simulated rain drops ~25-55 % of the returns (more at range): gaps between returns grow, so more curb "
     "transitions fall into ambiguous gaps; precision drops more than recall.",
 ]
@@ -580,6 +625,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sensors", default="32,64",
                     help="simulated sensors of the localization rows: 32 (dry and rain, every front-end "
                          "variant) and/or 64 (HDL-64E like, dry, default front end)")
+    ap.add_argument("--extra-64-rain", action="store_true",
+                    help="only the 64-beam rain localization rows (a supplement table; use another --out)")
     ap.add_argument("--notes-only", action="store_true",
                     help="only rewrite the 'Reading the numbers' section of --out (no measurements)")
     args = ap.parse_args(argv)
@@ -597,6 +644,25 @@ def main(argv=None) -> int:
              f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. Timings are `time.process_time()` "
              "(one core) per sweep, BEV only.", ""]
     pics = {}
+    if args.extra_64_rain:
+        # supplementary rows: the 64-beam sensor in rain (same poses and windows as the main table)
+        from bevclassic.lidar.simulate import SimLidarConfig
+
+        rows = bench_sim_localization(args.loc_samples, frames=frames, variants={"default": {}},
+                                      conditions=(True,), sim_config=SimLidarConfig.hdl64())
+        lines += ["## Simulated localization, 64 beams in rain (supplement to `lidar.md`)", "",
+                  f"{args.loc_samples} poses (towns 11-14, the same poses and windows as "
+                  "the 32-beam rain rows of `lidar.md`; rain noise drawn in the same way), `SimLidarConfig.hdl64()`, default front end, "
+                  "localizer defaults. Goal: R@2m >= 0.80.", "",
+                  "| sensor | condition | front end | sweeps | samples | observed | R@1m | R@2m | R@5m | R@2m and 2 deg | BEV ms |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in sorted(rows, key=lambda r: r["frames"]):
+            lines.append(f"| 64 beams | {r['condition']} | {r['variant']} | {r['frames']} | {r['n']} | {r['valid']:.2f} | "
+                         f"{r['R@1m']:.2f} | {r['R@2m']:.2f} | {r['R@5m']:.2f} | {r['R@2m&2deg']:.2f} | {r['ms']:.0f} |")
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text("\n".join(lines) + "\n")
+        print("\n".join(lines))
+        return 0
     if not args.skip_sim:
         from bevclassic.lidar.simulate import SimLidarConfig
 
