@@ -17,13 +17,16 @@ from .errors import InputError
 from .geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
 
 __all__ = [
-    "CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
+    "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
     "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.
 CLASSES: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_line",
                             "carpark_area", "divider")
+#: The classes painted on the road surface: thin, and seen by perception only near the sensor,
+#: so corruption, retrieval and fusion treat them apart from the area classes.
+MARKING_CLASSES: tuple[str, ...] = ("ped_crossing", "stop_line", "divider")
 
 
 def _check_classes(classes: Sequence[str], n_layers: int) -> tuple[str, ...]:

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import ConfigError, InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
-from ..raster import CLASSES, BEVRaster, MapRaster
+from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
 
 __all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapCanvas",
            "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "channel_structure_m2",
@@ -226,9 +226,6 @@ def query_pyramid(query: BEVRaster, specs: Sequence[ChannelSpec], *, resolutions
                           edge_sigma_m=edge_sigma_m, valid=query.valid) * valid
     return tuple(QueryPyramid(block_mean(feats, f), block_mean(valid, f), EgoFrame((h // f, w // f), r))
                  for r, f in zip(resolutions, factors))
-
-
-MARKING_CLASSES = ("ped_crossing", "stop_line", "divider")
 
 
 def support_groups(specs: Sequence[ChannelSpec], query: BEVRaster, *, radius_m: float,

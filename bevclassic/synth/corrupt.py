@@ -67,12 +67,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..raster import BEVRaster
+from ..raster import MARKING_CLASSES, BEVRaster
 
 __all__ = ["CorruptionLevel", "LEVELS", "corrupt", "for_context", "AREA_CLASSES", "MARKING_CLASSES"]
 
 AREA_CLASSES = ("drivable_area", "walkway", "carpark_area")
-MARKING_CLASSES = ("ped_crossing", "stop_line", "divider")
 
 
 @dataclass(frozen=True)
