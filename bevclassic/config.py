@@ -125,8 +125,8 @@ def from_mapping(cls, data: Mapping | None, *, where: str = "config"):
 
 def _merge_onto_default(f: dataclasses.Field, value: Any) -> Any:
     """A partial mapping for a nested-dataclass field is applied on top of that field's own
-    default, so ``night.camera.divider=0.2`` keeps the other night weights instead of
-    resetting them to the nested class' generic defaults."""
+    default, so ``night.camera.divider=[3.5, -0.1]`` keeps the other night evidence tables
+    instead of resetting them to the nested class' generic defaults."""
     if not isinstance(value, Mapping):
         return value
     if f.default_factory is not dataclasses.MISSING:
