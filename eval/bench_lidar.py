@@ -498,7 +498,10 @@ def bench_nuscenes(bev_options: dict | None = None):
 NOTES = [
     "**Which set-up meets R@2m >= 0.80 (simulated, 40 held-out poses, towns 11-14):** only the 64-beam "
     "sensor (`SimLidarConfig.hdl64()`, Argoverse 2 like) with 4 or 8 accumulated sweeps: 0.82 / 0.82 "
-    "(dry; 1 / 2 sweeps 0.65 / 0.75; rain was not run for 64 beams). The 32-beam car misses at every "
+    "dry (1 / 2 sweeps 0.65 / 0.75), and in rain only with 8 sweeps: 0.65 / 0.70 / 0.78 / 0.80 for "
+    "1 / 2 / 4 / 8 (`lidar_64rain.md`, `python eval/bench_lidar.py --extra-64-rain --out "
+    "eval/results/lidar_64rain.md`; 8 sweeps is 32 of 40 poses, exactly at the goal; 4 sweeps one pose "
+    "short). The 32-beam car misses at every "
     "sweep count: the default front end gives 0.42 / 0.45 / 0.57 / 0.65 for 1 / 2 / 4 / 8 sweeps dry and "
     "0.42 / 0.42 / 0.47 / 0.60 in rain; the *low reference* option 0.42 / 0.53 / 0.60 / 0.72 dry and "
     "0.38 / 0.50 / 0.53 / 0.62 in rain. With n = 40 one pose is 0.025 and the 95 % interval at 0.6 is "
