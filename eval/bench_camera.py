@@ -103,11 +103,10 @@ def lidar_overlay(rig: dict) -> np.ndarray:
     return _small(img, 480)
 
 
-def real_keyframe(lines: list[str]) -> None:
+def real_keyframe(lines: list[str], fusion_options: dict | None = None) -> None:
     import cv2
 
     from bevclassic.segmentation.camera import CameraSegmenter
-    from bevclassic.segmentation.fusion import FusionSegmenter
     from bevclassic.vector.geojson import read_geojson
     from bevclassic.vector.rasterize import render_vector_query
 
@@ -148,7 +147,9 @@ def real_keyframe(lines: list[str]) -> None:
     cam_only = CameraSegmenter(CameraSegmenter.Config()).run(inputs)
     t_cam = time.process_time() - t0
     t0 = time.process_time()
-    fused = FusionSegmenter(FusionSegmenter.Config()).run(inputs)
+    from bevclassic.registry import create
+
+    fused = create("segmenter", "fusion", fusion_options or {}).run(inputs)
     t_fus = time.process_time() - t0
     pose = Pose2D.from_matrix(rig["ego2global"])
     vmap = read_geojson(KEYFRAME / "maps" / "onenorth_drivable_area.json")
@@ -404,13 +405,17 @@ def simulated(lines: list[str], *, poses: int, town_seed: int, localize: bool, w
             t = getattr(w, name)
             lines.append(f"| {ctx} | {name} | " + " | ".join(f"{t.get(c)[0]:+.2f} / {t.get(c)[1]:+.2f}"
                                                               for c in TABLE_CLASSES) + " |")
-    lines += [""] + ["Fusion rule: per class, the sum of the inputs' `LLR+` (where the input says present) or", '`LLR-` (absent), linear in its evidence. The camera inputs are scaled per pixel by a quality', "measured from the images (signal-to-noise over each image's own noise estimate, and viewing", 'distance). A pixel is valid where some class reaches |log-odds| >= min_evidence, and the fused', "evidence there is the posterior (flat prior). So the night camera's road (+0.34 / -0.38) alone", 'decides nothing, and the night BEV falls back to the lidar. See `camera_notes.md`, round 3.']
+    lines += [""] + ["Fusion rule: per class, the sum of the inputs' `LLR+` (where the input says present) or", '`LLR-` (absent), linear in its evidence. The camera inputs are scaled per pixel by a quality', "measured from the images (signal-to-noise over each image's own noise estimate, and viewing", 'distance). A pixel is valid where some class reaches |log-odds| >= min_evidence, and the fused', "evidence there is the posterior (flat prior). So the night camera's road (+0.34 / -0.38) alone", 'decides nothing, and the night BEV falls back to the lidar.'] + (
+        [f"Where the lidar observed the ground the camera's road reading counts at most "
+         f"{weights.camera_road_cap:g} log-odds", "either way, so the lidar decides the road surface it measured."]
+        if weights.camera_road_cap is not None else []) + ["See `camera_notes.md`, rounds 3 and 3b."]
     lines += ["", "### Per-class IoU", "",
               "IoU per class (evidence >= 0.5), pooled over the poses (sum of intersections / sum of",
               "unions), judged on the pixels the fused BEV observed (a sensor's unobserved pixels count",
               "as 'absent', so the camera's 35 m range costs it recall). 'camera' is the camera-only",
               "segmenter (no lidar masking or seed); the fused BEV uses the lidar-masked, lidar-seeded",
-              "camera (and the unmasked one on the ground the mask removed). Fused evidence is graded",
+              "camera" + (" (and the unmasked one on the ground the mask removed)" if weights.camera_shadow else "")
+              + ". Fused evidence is graded",
               "(a posterior), so a weak 'yes' counts at the 0.5 cut. 'observed' = mean valid pixels",
               "per sample (of 40,000).", ""]
     head = "| context | BEV | " + " | ".join(EVAL_CLASSES) + " | mean | observed |"
@@ -503,10 +508,10 @@ def main(argv=None) -> int:
         return 0
     lines = ["# Camera IPM, camera segmentation and context-aware fusion", "",
              "Reproduce:", "", "```", cmd.rstrip(), "```", ""]
-    real_keyframe(lines)
-    if not args.skip_sim:
-        from bevclassic.config import parse_overrides
+    from bevclassic.config import parse_overrides
 
+    real_keyframe(lines, parse_overrides(args.fusion_set))
+    if not args.skip_sim:
         simulated(lines, poses=args.poses, town_seed=args.town_seed, localize=not args.no_localize,
                   workers=args.workers, frames=args.frames, fusion_options=parse_overrides(args.fusion_set),
                   localizer_options=parse_overrides(args.localizer_set))

@@ -10,6 +10,7 @@ from bevclassic.raster import CLASSES, BEVRaster, render_query
 from bevclassic.registry import create
 from bevclassic.segmentation.fusion import ClassEvidence, context_name, fuse_evidence, likelihood_ratios
 from bevclassic.stages import SensorInput
+from conftest import real_data
 
 FRAME = EgoFrame((4, 4), 0.5)
 
@@ -66,6 +67,54 @@ def test_pixel_quality_scales_evidence_and_zero_quality_adds_no_validity():
     np.testing.assert_allclose(out.layer("divider")[:, 0], _sigmoid(3.0), rtol=1e-6)
     with pytest.raises(ValueError, match="quality"):
         fuse_evidence({"camera": camera}, {"camera": ClassEvidence()}, quality={"camera": np.ones((2, 2))})
+
+
+def test_capped_camera_road_cannot_overturn_the_lidar_where_it_looked():
+    lidar = _raster(1.0, slice(0, 2))    # lidar: "road" on columns 0-1
+    camera = _raster(0.0, slice(0, 4))   # camera: "not road" everywhere
+    tables = {"lidar": ClassEvidence(drivable_area=(1.2, -3.0)), "camera": ClassEvidence(drivable_area=(3.6, -1.5))}
+    free = fuse_evidence({"lidar": lidar, "camera": camera}, tables, min_evidence=0.1)
+    np.testing.assert_allclose(free.layer("drivable_area")[:, 0], _sigmoid(1.2 - 1.5), rtol=1e-6)  # camera wins
+    out = fuse_evidence({"lidar": lidar, "camera": camera}, tables, min_evidence=0.1, capped=lidar.valid,
+                        caps={"camera": {"drivable_area": 1.0}})
+    d = out.layer("drivable_area")
+    np.testing.assert_allclose(d[:, 0], _sigmoid(1.2 - 1.0), rtol=1e-6)  # the lidar's road stands
+    np.testing.assert_allclose(d[:, 3], _sigmoid(-1.5), rtol=1e-6)       # uncapped off the lidar
+    assert (d[:, :2] >= 0.5).all() and (d[:, 2:] < 0.5).all()
+
+
+def _real_keyframe_inputs():
+    calib = real_data("nuscenes-onenorth-0061", "sample", "calib_pose.json")
+    vmap_file = real_data("nuscenes-onenorth-0061", "maps", "onenorth_drivable_area.json")
+    from bevclassic.camera.rig import nuscenes_rig
+    from bevclassic.geometry import Pose2D
+    from bevclassic.vector.geojson import read_geojson
+    from bevclassic.vector.rasterize import render_vector_query
+
+    rig = nuscenes_rig(calib)
+    sensors = {"lidar": str(rig["lidar_file"]), "lidar_format": "nuscenes_bin",
+               "T_ego_lidar": rig["lidar2ego"].tolist(),
+               "cameras": [{"name": n, "image": str(rig["files"][n]), "K": c.K.tolist(),
+                            "T_ego_cam": c.T_ego_cam.tolist()} for n, c in rig["cameras"].items()]}
+    inputs = SensorInput(sensors=sensors, context={"night": False, "rain": False}, root="/")
+    gt = render_vector_query(read_geojson(vmap_file), Pose2D.from_matrix(rig["ego2global"]),
+                             EgoFrame.square(100.0, 0.5), classes=("drivable_area",))
+    return inputs, gt
+
+
+def test_real_keyframe_fused_road_keeps_the_lidar_road():
+    inputs, gt = _real_keyframe_inputs()
+    out = create("segmenter", "fusion").run(inputs)
+    lidar_seen = out.lidar.valid & gt.valid
+    fused_own = _iou(out.bev, gt, "drivable_area", out.bev.valid & gt.valid)
+    lidar_on_lidar = _iou(out.lidar, gt, "drivable_area", lidar_seen)
+    fused_on_lidar = _iou(out.bev, gt, "drivable_area", lidar_seen)
+    # measured 2026-12-13 (round 3b): lidar 0.876 on its cells, fused 0.876 there and 0.657
+    # on its own area; round 3 (uncapped camera road, camera_shadow on): 0.717 and 0.403
+    assert lidar_on_lidar > 0.8, lidar_on_lidar
+    assert fused_on_lidar >= lidar_on_lidar - 0.01, (lidar_on_lidar, fused_on_lidar)
+    assert fused_own > 0.6, fused_own
+    assert out.camera_shadow is None
 
 
 def test_likelihood_ratios_from_counts():
@@ -132,13 +181,13 @@ def test_fused_iou_on_simulated_sample(simulated_sample):
     lidar = _iou(out.lidar, gt, "drivable_area", region)
     camera = _iou(out.camera.bev, gt, "drivable_area", region)
     fused = _iou(out.bev, gt, "drivable_area", region)
-    # measured on this sample (2026-12-13 21:07, evidence tables): lidar 0.897, camera 0.808,
-    # fused 0.910 (session 2's weighted mean: 0.92 / 0.81 / 0.92; the fused evidence is
-    # graded, so weakly positive pixels count at the 0.5 cut: 0.95 when only decided
-    # classes were kept, which localized worse)
+    # measured on this sample (2026-12-13 21:59, round 3b defaults: camera road capped where
+    # the lidar looked, no camera_shadow): lidar 0.921, camera 0.808, fused 0.921 (round 3:
+    # 0.931; session 2's weighted mean: 0.92 / 0.81 / 0.92; the fused evidence is graded, so
+    # weakly positive pixels count at the 0.5 cut)
     assert fused > 0.88, (lidar, camera, fused)
     assert fused >= max(lidar, camera), (lidar, camera, fused)
-    # walkway: lidar 0.45, camera (light ground beside the road) 0.65, fused 0.73
+    # walkway: lidar 0.47, camera (light ground beside the road) 0.65, fused 0.71 (round 3: 0.73)
     walk = [_iou(b, gt, "walkway", region) for b in (out.lidar, out.camera.bev, out.bev)]
     assert walk[1] > 0.5, walk
     assert walk[2] >= max(walk[:2]) + 0.03, walk

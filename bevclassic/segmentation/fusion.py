@@ -26,12 +26,21 @@ class keeps its graded posterior ``sigmoid(l_c)``. So:
   camera's "road" (+3.66) nearly cancel, and the camera's "not road" (-1.55) beats the
   lidar's "road" (+1.20), which over-calls road onto flat verges (FPR 0.29).
 
+Where the lidar observed the ground, the camera's road reading counts at most
+``camera_road_cap`` (1.0) log-odds either way: the lidar's flat-ground "road" (+1.20)
+then stands against the camera's "not road", and its "not road" (-3.05) against the
+camera's "road". The simulated tables say the camera's "not road" (-1.55) should win
+there; on the real nuScenes keyframe it erased the lidar's road (lidar road IoU 0.876,
+fused 0.717 on the same cells) and on the tuning towns the cap changed nothing (0 / 0
+paired samples of 180; see ``camera_notes.md``, round 3b).
+
 The lidar also helps the camera *before* fusion: its occupied cells (and their
 shadows) are removed from the IPM, and its flat ground seeds the camera's road
-colour model. The ground the occupancy mask removed is not lost: the same images
-segmented without the mask (``camera_shadow``) add their own, much weaker, measured
-evidence there (road LLR +1.17 / -0.14 by day: behind a parked car the IPM smears
-the car, so only "road" readings still count).
+colour model. Optionally (``camera_shadow``, off by default) the ground the occupancy
+mask removed is segmented again without the mask and adds its own, much weaker,
+measured evidence there (road LLR +1.17 / -0.14 by day). On the tuning towns it added
+1-3 samples of 180 (not significant); on the real keyframe it put 3,200 px of false
+road beside the road (IoU 0.18 there), so it is off.
 
 Default tables (:class:`ContextEvidence` per context; ``(LLR+, LLR-)`` per class), from
 ``.venv/bin/python eval/bench_camera.py --calibrate 5,6,7 --poses 20`` (``camera_calibration.md``):
@@ -175,7 +184,9 @@ def likelihood_ratios(counts, *, min_positive: int = 50, min_said: int = 20) -> 
 
 def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence], *,
                   classes=CLASSES, min_evidence: float = 0.5,
-                  quality: dict[str, np.ndarray] | None = None) -> BEVRaster:
+                  quality: dict[str, np.ndarray] | None = None,
+                  capped: np.ndarray | None = None,
+                  caps: dict[str, dict[str, float]] | None = None) -> BEVRaster:
     """Sum of the sensors' measured log-likelihood ratios per class (module docstring).
 
     Parameters
@@ -188,6 +199,10 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
         class is decided.
     quality : {name: (H, W) float in [0, 1]}, optional; scales that sensor's readings
         per pixel (0 = that pixel of the sensor counts as unobserved).
+    capped : (H, W) bool, optional; the pixels where ``caps`` apply.
+    caps : {name: {class: cap}}, optional; on ``capped`` pixels that sensor's reading of
+        that class adds at most ``cap`` log-odds either way (e.g. the camera's road where
+        the lidar observed the ground).
 
     Returns
     -------
@@ -215,7 +230,11 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
             if (pos == 0 and neg == 0) or c not in r.classes:
                 continue
             e = np.clip(r.layer(c), 0.0, 1.0)
-            logodds[i] += t * (e * pos + (1.0 - e) * neg)
+            llr = t * (e * pos + (1.0 - e) * neg)
+            cap = (caps or {}).get(name, {}).get(c)
+            if cap is not None and capped is not None:
+                llr = np.where(capped, np.clip(llr, -cap, cap), llr)
+            logodds[i] += llr
             said[i] |= t > 0
     valid = np.any(np.abs(logodds) >= min_evidence, axis=0)
     # on a valid pixel every class keeps its graded posterior, also a weak one (a faint
@@ -267,9 +286,13 @@ class FusionSegmenter:
             IPM mask (:func:`~bevclassic.camera.occupancy.ground_occupancy`); 2 ignores the
             single floating echoes of rain.
         camera_shadow : also segment the images without the lidar mask and add that
-            evidence (``camera_shadow`` table) on the ground the mask removed.
+            evidence (``camera_shadow`` table) on the ground the mask removed. Off: it
+            over-calls road on real images (module docstring).
         min_evidence : |log-odds| needed to decide a class at a pixel (see
             :func:`fuse_evidence`); a pixel is valid where some class is decided.
+        camera_road_cap : where the lidar observed the ground, the camera's
+            drivable_area reading adds at most this many log-odds either way (None: no
+            cap), so the lidar decides the road surface it measured.
         camera_quality : scale the camera's evidence per pixel by its measured quality.
         quality : the quality's options (:class:`~bevclassic.camera.quality.QualityConfig`).
         """
@@ -286,8 +309,9 @@ class FusionSegmenter:
         occupancy_mask: bool = True
         lidar_seed: bool = True
         occupancy_min_returns: int = 2
-        camera_shadow: bool = True
+        camera_shadow: bool = False
         min_evidence: float = 0.5
+        camera_road_cap: float | None = 1.0
         camera_quality: bool = True
         quality: QualityConfig = field(default_factory=QualityConfig)
 
@@ -354,7 +378,12 @@ class FusionSegmenter:
             if shadow is not None:
                 qmap["camera_shadow"] = q_plain.quality
         tables = {"lidar": table.lidar, "camera": table.camera, "camera_shadow": table.camera_shadow}
-        bev = fuse_evidence(rasters, tables, min_evidence=self.config.min_evidence, quality=qmap)
+        capped = caps = None
+        if lidar_bev is not None and self.config.camera_road_cap is not None:
+            capped = rasters["lidar"].valid
+            caps = {n: {"drivable_area": self.config.camera_road_cap} for n in ("camera", "camera_shadow")}
+        bev = fuse_evidence(rasters, tables, min_evidence=self.config.min_evidence, quality=qmap,
+                            capped=capped, caps=caps)
         return FusionOutput(bev, lidar_bev, cam, occ, ctx, quality, shadow)
 
 
