@@ -255,7 +255,8 @@ def test_pyramid_wide_fine_search_reaches_a_truth_7m_from_its_seed(town, grid):
     q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
     (qf,) = F.query_pyramid(q, r.specs, edge_sigma_m=cfg.edge_sigma_m, resolutions=[cfg.fine_resolution])
     weights = np.array([s.weight for s in r.specs])
-    active = r._active(q, qf)
+    active = F.active_channels(q, r.specs, min_area_m2=cfg.min_channel_area_m2,
+                               edge_sigma_m=cfg.edge_sigma_m, level=qf)
     pf = index.positions("fine")
     seed = pf.index_of((pose.x + 7.0, pose.y - 1.0))
     errors = {}
@@ -299,7 +300,9 @@ def test_pyramid_a_lone_stop_line_counts():
             q = render_query(town, pose, EgoFrame.square(100.0, 0.5), interpolation="linear")
             (qf,) = F.query_pyramid(q, r.specs, edge_sigma_m=r.config.edge_sigma_m,
                                     resolutions=[r.config.fine_resolution])
-            assert bool(r._active(q, qf)[marks]) is expect_used
+            active = F.active_channels(q, r.specs, min_area_m2=area, edge_sigma_m=r.config.edge_sigma_m,
+                                       level=qf)
+            assert bool(active[marks]) is expect_used
             res = r.retrieve(q, index)
             if expect_used:
                 assert res.best.cell == grid.cell_of(pose.xy) and res.best.pose.distance(pose) < 1.0

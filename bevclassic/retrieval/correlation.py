@@ -164,11 +164,8 @@ class CorrelationRetriever:
         cfg = self.config
         (q,) = F.query_pyramid(query, self.specs, resolutions=[cfg.resolution / cfg.supersample],
                                edge_sigma_m=cfg.edge_sigma_m)
-        if cfg.min_channel_area_m2 < 0:
-            active = F.channel_variance(q) > 1e-3
-        else:
-            active = F.active_channels(query, self.specs, min_area_m2=cfg.min_channel_area_m2,
-                                       edge_sigma_m=cfg.edge_sigma_m)
+        active = F.active_channels(query, self.specs, min_area_m2=cfg.min_channel_area_m2,
+                                   edge_sigma_m=cfg.edge_sigma_m, level=q)
         weights = np.array([s.weight for s in self.specs])
         size = F.template_size(cfg.resolution, cfg.radius_m)
         pos = index.positions

@@ -28,11 +28,11 @@
 
 Every level scores the same *active* channels: those the query observed at least
 ``min_channel_area_m2`` of (:func:`~bevclassic.retrieval._features.channel_structure_m2`).
-A per-pixel variance test, as before, switched off exactly the rarest and most
-discriminative evidence (a stop line or a few divider dashes are far below 0.1 % of a
-100 m disc): on the tuning seeds it had the crossing channel off in 91 % and the
-divider in 68 % of the queries (now 39 % / 1 %), and several look-alikes won only because the
-marking that told them apart did not count.
+The measure is an area, not a per-pixel variance, because a variance test switches off
+exactly the rarest and most discriminative evidence: a stop line or a few divider dashes
+are far below 0.1 % of a 100 m disc. On the tuning seeds a variance test had the crossing
+channel off in 91 % and the divider in 68 % of the queries (the area rule: 39 % / 1 %), and
+several look-alikes won only because the marking that told them apart did not count.
 
 Grid cells holding a refined hypothesis get its fine score; the other cells get
 their coarse score mapped onto the fine scale by a least-squares line through the
@@ -288,7 +288,8 @@ class PyramidRetriever:
                                 resolutions=[cfg.coarse_resolution / cfg.supersample])
         (qf,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m,
                                 resolutions=[cfg.fine_resolution / cfg.supersample])
-        active = self._active(query, qf)
+        active = F.active_channels(query, self.specs, min_area_m2=cfg.min_channel_area_m2,
+                                   edge_sigma_m=cfg.edge_sigma_m, level=qf)
         if not active.any():
             return Retrieval.failed("query has no structure inside its valid area", n)
         weights = np.array([s.weight for s in self.specs])
@@ -351,14 +352,6 @@ class PyramidRetriever:
                 debug["final_places"] = len(finals)
                 debug["final_hypotheses"] = finals
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
-
-    def _active(self, query: BEVRaster, qf: F.QueryPyramid) -> np.ndarray:
-        """(K,) bool, the channels that take part in the score (see ``min_channel_area_m2``)."""
-        cfg = self.config
-        if cfg.min_channel_area_m2 < 0:
-            return F.channel_variance(qf) > 1e-3
-        return F.active_channels(query, self.specs, min_area_m2=cfg.min_channel_area_m2,
-                                 edge_sigma_m=cfg.edge_sigma_m)
 
     def _peak_at(self, surface: np.ndarray, i: int, j: int) -> tuple[float, float]:
         """Position index of a coarse peak, sub-pixel by parabola when ``coarse_subpixel``."""
