@@ -23,8 +23,8 @@ Pipeline of :func:`lidar_bev`:
 5. Surface material (:func:`material_labels`, ``material_labels=True``): the march's own
    road and walkway returns calibrate what asphalt and walkway look like in per-laser
    normalized intensity; where they differ clearly, ground cells the march left unknown
-   become road / walkway / other ground by material, and walkway that looks like neither
-   is dropped. A sweep whose sidewalk looks like its asphalt keeps the geometry alone.
+   become road / walkway / other ground by material, and walkway that looks like other
+   ground is dropped. A sweep whose sidewalk looks like its asphalt keeps the geometry alone.
 6. Painted markings (:mod:`.markings`) from ground-return intensity normalized per
    laser and range: dividers (long thin lines), crossings (stripes), stop lines
    (transverse bars), as expected paint per cell (``MarkingConfig.evidence``).
@@ -138,7 +138,7 @@ class LidarBEVConfig:
     #: own geometric road and walkway returns calibrate what asphalt and walkway look like in
     #: per-laser normalized intensity; where the two differ clearly, ground cells the march left
     #: unknown are labelled road / walkway / other ground by intensity (road also needs road
-    #: height), and raised cells the march called walkway but that look like neither are
+    #: height), and raised cells the march called walkway but that look like other ground are
     #: other ground. Off when the sweep's road and walkway do not differ (the gate below)
     material_labels: bool = True
     #: the gate: walkway returns at least this much brighter than road returns (median of the
@@ -147,17 +147,16 @@ class LidarBEVConfig:
     #: a cell is road (walkway) material when its mean log intensity lies within this fraction
     #: of the separation of the road (walkway) median
     material_band: float = 0.3
-    #: road material also needs the cell's level within this of the road returns' level, metres
+    #: road material also needs the cell's level at most this above the road returns' level
+    #: (cells lower than the road are not excluded), metres
     material_road_tol_m: float = 0.06
     #: cells with fewer ground returns than this are not labelled by material
     material_min_returns: int = 1
-    #: a material label needs this many like-labelled cells among its 5 x 5 neighbours (0: none)
-    material_min_neighbours: int = 0
     #: walkway material is calibrated on the geometry's walkway returns this close to the road
     #: (other ground on raised returns farther than ``walkway_max_width_m``), metres
     material_calib_m: float = 2.0
-    #: the log intensity of a return is averaged with its neighbours along the ring (this many
-    #: returns in all, same surface band): one return's speckle is ~25 %
+    #: the log intensity of a ground return is averaged with its neighbours along the ring (this
+    #: many returns in all; an even number uses one more): one return's speckle is ~25 %
     material_smooth_returns: int = 5
 
 
@@ -231,31 +230,59 @@ def _level_reference(ground: GroundModel, cfg: "LidarBEVConfig") -> GroundModel:
     return GroundModel(h.astype(np.float32), ground.support, ground.cell_m, ground.origin_m, ground.plane)
 
 
+@dataclass(frozen=True, eq=False)
+class MaterialLabels:
+    """Ground cells labelled by surface material (:func:`material_labels`), every mask (H, W) bool.
+
+    Attributes
+    ----------
+    road, walkway : cells whose ground returns look like the sweep's asphalt / walkway
+    other : raised ground of neither material (verges, lots, yards); disjoint from the two
+    separation : float, walkway minus road median of the log normalized intensity
+    """
+
+    road: np.ndarray
+    walkway: np.ndarray
+    other: np.ndarray
+    separation: float
+
+
+def _at_points(cell_mask: np.ndarray, flat: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(N,) bool: ``cell_mask`` (any shape, flat cell order) at each selected point's cell,
+    False at the points not in ``sel`` (e.g. off the canvas)."""
+    out = np.zeros(len(flat), bool)
+    out[sel] = cell_mask.reshape(-1)[flat[sel]]
+    return out
+
+
 def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray, flat: np.ndarray,
                     inside: np.ndarray, road: np.ndarray, walk: np.ndarray, cfg: "LidarBEVConfig", *,
-                    resolution: float):
+                    resolution: float) -> MaterialLabels | None:
     """Surface material of ground cells from intensity, calibrated on the sweep's own labels.
 
     Intensity is normalized per laser by the median of that laser's returns on the road the
-    geometry found (gain and the slow range fall-off cancel); ``x = log(I / median)``. The
-    road returns give ``x`` ~ 0, the walkway returns (raised ground next to a curb) their own
-    median ``mu_w``. When ``mu_w >= material_min_sep`` the two materials are told apart per
-    cell by the mean ``x`` of its ground returns (paint, ``x`` >= log 3, is left out).
+    geometry found (gain and the slow range fall-off cancel); ``x = log(I / median)``,
+    averaged along the ring (``material_smooth_returns``). The road returns give a median
+    ``mu_r`` ~ 0, the walkway returns within ``material_calib_m`` of the road their own
+    median ``mu_w``, raised returns farther than ``walkway_max_width_m`` from the road the
+    median ``mu_o`` of other ground. When ``mu_w - mu_r >= material_min_sep`` the materials
+    are told apart per cell by the mean ``x`` of its ground returns (paint, ``x`` >= log 3, is
+    left out).
 
     Parameters
     ----------
     cloud : PointCloud (one sweep, ego frame)
-    hroad : (N,) float, height above the road-level reference
+    hroad : (N,) float, height above the road-level reference, metres
     is_ground : (N,) bool
     flat, inside : (N,) int / bool, canvas cell of every point and whether it is on the canvas
     road, walk : (H, W) bool, the geometry's road and walkway
     cfg : LidarBEVConfig
+    resolution : float, metres per canvas pixel
 
     Returns
     -------
-    None when the gate fails (no intensity or ring, too few labelled returns, or road and
-    walkway alike); else a dict of (H, W) bool ``road``, ``walkway``, ``other`` (ground of
-    neither material) and the float ``separation``.
+    MaterialLabels, or None when the gate fails (no intensity or ring, too few labelled
+    returns, or road and walkway alike).
     """
     if cloud.intensity is None or cloud.ring is None:
         return None
@@ -267,10 +294,8 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
     ring = cloud.ring.astype(np.int64)
     ring = ring - ring.min()
     nr = int(ring.max()) + 1
-    on_road = np.zeros(len(g), bool)
-    on_walk = np.zeros(len(g), bool)
-    on_road[g] = road.reshape(-1)[flat[g]]
-    on_walk[g] = walk.reshape(-1)[flat[g]]
+    on_road = _at_points(road, flat, g)
+    on_walk = _at_points(walk, flat, g)
     inten = cloud.intensity.astype(np.float64)
     sel = np.flatnonzero(on_road)
     med, cnt = cell_percentile(ring[sel], inten[sel], nr, 50.0)
@@ -284,9 +309,8 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
 
     # walkway calibration: raised returns right behind the road's edge (a sidewalk is 2-4 m
     # wide; farther back the march's walkway may be a verge)
-    dist = cv2.distanceTransform((~road).astype(np.uint8), cv2.DIST_L2, 3).reshape(-1)
-    near_edge = np.zeros(len(g), bool)
-    near_edge[g] = dist[flat[g]] * resolution <= cfg.material_calib_m
+    road_dist_m = cv2.distanceTransform((~road).astype(np.uint8), cv2.DIST_L2, 3) * resolution
+    near_edge = _at_points(road_dist_m <= cfg.material_calib_m, flat, g)
     r_x = x[use & on_road]
     w_x = x[use & on_walk & near_edge]
     if len(r_x) < 100 or len(w_x) < 30:
@@ -297,8 +321,7 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
         return None
     lvl_r = float(np.median(hroad[use & on_road]))
     # the other ground (verges, lots, yards): raised returns far from the road
-    far = np.zeros(len(g), bool)
-    far[g] = dist[flat[g]] * resolution > cfg.walkway_max_width_m
+    far = _at_points(road_dist_m > cfg.walkway_max_width_m, flat, g)
     o_x = x[use & far & (hroad - lvl_r > cfg.material_road_tol_m)]
     mu_o = float(np.median(o_x)) if len(o_x) >= 30 else np.nan
     f = flat[use]
@@ -310,7 +333,8 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
     band = cfg.material_band * sep
     is_r = enough & (np.abs(mean_x - mu_r) <= band) & ~raised
     # raised ground: walkway or other by the nearer median (other only when it differs from
-    # the walkway's by the gate's separation; else raised ground of walkway material is walkway)
+    # the walkway's by half the gate's separation; else raised ground of walkway material is
+    # walkway)
     if np.isfinite(mu_o) and abs(mu_w - mu_o) >= 0.5 * cfg.material_min_sep:
         mid = 0.5 * (mu_w + mu_o)
         w_side = (mean_x > mid) if mu_w > mu_o else (mean_x < mid)
@@ -319,24 +343,14 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
     else:
         is_w = enough & raised & (np.abs(mean_x - mu_w) <= band)
         other = np.zeros(n, bool)
-    shp = (H, W)
-    if cfg.material_min_neighbours > 0:
-        # a material label stands when the cells around it (5 x 5) agree: a ring crossing a
-        # surface gives an arc of like cells, a lone bright or dark return is speckle
-        def agreed(m):
-            m = m.reshape(shp).astype(np.float32)
-            k = cv2.boxFilter(m, -1, (5, 5), normalize=False)
-            return ((m > 0) & (k >= cfg.material_min_neighbours + 1)).reshape(-1)
-
-        is_r, is_w, other = agreed(is_r), agreed(is_w), agreed(other)
-    return {"road": is_r.reshape(shp), "walkway": is_w.reshape(shp), "other": other.reshape(shp),
-            "separation": sep}
+    return MaterialLabels(is_r.reshape(H, W), is_w.reshape(H, W), other.reshape(H, W), sep)
 
 
 def _ring_smooth(cloud: PointCloud, x: np.ndarray, use: np.ndarray, k: int) -> np.ndarray:
-    """Running mean of ``x`` over ``k`` consecutive ``use`` returns of the same ring (by azimuth
-    around the sensor); returns whose window crosses a ring end or an azimuth gap > 2 deg keep
-    their own value. Other entries are returned unchanged."""
+    """Running mean of ``x`` over ``k`` consecutive ``use`` returns of the same ring, ordered by
+    azimuth around the sensor (an even ``k`` averages ``k + 1``); a return whose window would
+    run past either end of its ring or span more than 2 deg of azimuth keeps its own value, as
+    do the entries not in ``use``."""
     if k <= 1:
         return x
     out = x.copy()
@@ -789,7 +803,9 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
 
 def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes) -> LidarBEV:
     """Each sweep's BEV in its own ego frame, warped into the current one; per cell the class
-    evidence is the mean over the sweeps that observed it, valid where any did.
+    evidence is the mean over the sweeps that observed it weighted by ``1 / (1 + range /
+    fusion_range_m)`` (``fusion="mean"``) or that of the sweep observing it from the shortest
+    range (``fusion="nearest"``), valid where any sweep observed it.
 
     Statistics, ground, barriers and marking segments are those of the current sweep (the
     one whose pose is closest to the current ego frame)."""
@@ -814,24 +830,23 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
         M = pixel_transform(P, Pose2D.from_matrix(poses[s]), P)
         # near returns are denser and their labels more reliable: weight by range
         w = out.raster.valid / (1.0 + np.hypot(c[..., 0] - org[0], c[..., 1] - org[1]) / cfg.fusion_range_m)
+        val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
         if cfg.fusion == "nearest":
-            # the sweep that saw a cell from closest decides it alone
+            # the largest weight is the shortest range: that sweep decides the cell alone
             lay = warp_layers(out.raster.layers, M, frame.shape, interpolation="nearest")
-            val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
             if acc is None:
                 acc, cnt = lay * (val > 0), val
             else:
-                better = val > cnt
-                acc = np.where(better[None], lay, acc)
+                acc = np.where((val > cnt)[None], lay, acc)
                 cnt = np.maximum(cnt, val)
         else:
             lay = warp_layers(out.raster.layers * w, M, frame.shape, interpolation="nearest")
-            val = warp_layers(w.astype(np.float32), M, frame.shape, interpolation="nearest")
             acc, cnt = (lay, val) if acc is None else (acc + lay, cnt + val)
         if s == current or base is None:
             base = out
     if cfg.fusion == "nearest":
-        acc, cnt = acc, np.where(cnt > 0, 1.0, 0.0).astype(np.float32)
+        # acc holds the deciding sweep's evidence itself: divide by 1 where observed
+        cnt = np.where(cnt > 0, 1.0, 0.0).astype(np.float32)
     raster = BEVRaster((acc / np.maximum(cnt, 1e-6)).astype(np.float32), tuple(classes), frame, cnt > 0)
     return LidarBEV(raster, base.stats, base.ground, base.obstacle, base.curb, base.markings, len(cloud))
 
@@ -851,8 +866,7 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
 
     curb = _curb_cells(frame, xyz, hgt, cfg)
     flat, inside = _cell_index(frame, xyz[:, :2])
-    curb_pt = np.zeros(len(xyz), bool)
-    curb_pt[inside] = curb.reshape(-1)[flat[inside]]
+    curb_pt = _at_points(curb, flat, inside)
     ring_curb, rises_ccw, ring_key = ring_curb_points(cloud, hgt, cfg, tuple(origins[0, :2]))
     curb_pt |= ring_curb
     rc = np.flatnonzero(ring_curb)
@@ -880,9 +894,7 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     for _ in range(cfg.level_passes - 1):
         # refit the level reference to the road returns found so far: the road becomes
         # ~0 everywhere, raised ground a curb's height up, and the next pass is sharper
-        on_road = np.zeros(len(xyz), bool)
-        on_road[inside] = road.reshape(-1)[flat[inside]]
-        on_road &= np.abs(hgt) < cfg.obstacle_min_m
+        on_road = _at_points(road, flat, inside) & (np.abs(hgt) < cfg.obstacle_min_m)
         if on_road.sum() < 50:
             break
         ref = fit_surface(xyz[on_road], like=level_ref, sigma_m=cfg.road_surface_sigma_m)
@@ -903,9 +915,11 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
         mat = material_labels(cloud, hroad, is_ground, flat, inside, road, walk, cfg,
                               resolution=frame.resolution)
         if mat is not None:
-            new = ~valid & (mat["road"] | mat["walkway"] | mat["other"])
-            road = road | (new & mat["road"])
-            walk = (walk & ~(mat["other"] & ~mat["walkway"])) | (new & mat["walkway"])
+            # material only adds what the march left unknown, except that the march's walkway
+            # of other-ground material stops being walkway (it stays observed)
+            new = ~valid & (mat.road | mat.walkway | mat.other)
+            road = road | (new & mat.road)
+            walk = (walk & ~mat.other) | (new & mat.walkway)
             valid = valid | new
     if cfg.walls_valid:
         # tall vertical structure (walls, building fronts, poles): certainly not drivable,
