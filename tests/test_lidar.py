@@ -444,3 +444,21 @@ def test_nuscenes_keyframe_drivable_iou_does_not_regress():
     gt = render_vector_query(vmap, pose, FRAME)
     # measured 0.87 (valid), precision 0.91
     assert _iou_valid(out.raster, gt, "drivable_area") >= 0.8
+
+
+def test_cloud_without_origins_uses_default_origin_everywhere():
+    # a sweep whose sensor sits 3 m ahead and 1 m left of the ego origin, given once with its
+    # origin and once without, the origin only in the config: the two BEVs must agree (the
+    # material calibration's ring order once measured azimuths around the ego origin instead)
+    town = _street()
+    cloud = simulate_sweep(town, Pose2D(0.0, -2.0, 0.05), rng=np.random.default_rng(0))
+    shift = np.array([3.0, 1.0, 0.0])
+    org = cloud.origins + shift
+    assert org.shape == (1, 3)
+    xyz = (cloud.xyz + shift).astype(np.float32)
+    with_origin = PointCloud(xyz, cloud.intensity, cloud.ring, origins=org)
+    bare = PointCloud(xyz, cloud.intensity, cloud.ring)
+    a = lidar_bev(with_origin, frame=FRAME)
+    b = lidar_bev(bare, frame=FRAME, config=LidarBEVConfig(default_origin_xy=(float(org[0, 0]), float(org[0, 1]))))
+    assert a.raster.valid.sum() > 1000
+    assert np.array_equal(a.raster.valid, b.raster.valid) and np.array_equal(a.raster.layers, b.raster.layers)

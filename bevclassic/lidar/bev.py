@@ -257,7 +257,7 @@ def _at_points(cell_mask: np.ndarray, flat: np.ndarray, sel: np.ndarray) -> np.n
 
 def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray, flat: np.ndarray,
                     inside: np.ndarray, road: np.ndarray, walk: np.ndarray, cfg: "LidarBEVConfig", *,
-                    resolution: float) -> MaterialLabels | None:
+                    resolution: float, origin_xy: tuple[float, float]) -> MaterialLabels | None:
     """Surface material of ground cells from intensity, calibrated on the sweep's own labels.
 
     Intensity is normalized per laser by the median of that laser's returns on the road the
@@ -278,6 +278,7 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
     road, walk : (H, W) bool, the geometry's road and walkway
     cfg : LidarBEVConfig
     resolution : float, metres per canvas pixel
+    origin_xy : (2,) float, the sensor's position (ego frame), the centre of the ring order
 
     Returns
     -------
@@ -304,7 +305,7 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
     with np.errstate(invalid="ignore", divide="ignore"):
         x = np.log(inten / norm)
     use = g & np.isfinite(x) & (x < np.log(3.0))
-    x = _ring_smooth(cloud, x, use, cfg.material_smooth_returns)
+    x = _ring_smooth(cloud, x, use, cfg.material_smooth_returns, origin_xy)
     import cv2
 
     # walkway calibration: raised returns right behind the road's edge (a sidewalk is 2-4 m
@@ -346,9 +347,9 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
     return MaterialLabels(is_r.reshape(H, W), is_w.reshape(H, W), other.reshape(H, W), sep)
 
 
-def _ring_smooth(cloud: PointCloud, x: np.ndarray, use: np.ndarray, k: int) -> np.ndarray:
+def _ring_smooth(cloud: PointCloud, x: np.ndarray, use: np.ndarray, k: int, origin_xy) -> np.ndarray:
     """Running mean of ``x`` over ``k`` consecutive ``use`` returns of the same ring, ordered by
-    azimuth around the sensor (an even ``k`` averages ``k + 1``); a return whose window would
+    azimuth around the sensor at ``origin_xy`` (an even ``k`` averages ``k + 1``); a return whose window would
     run past either end of its ring or span more than 2 deg of azimuth keeps its own value, as
     do the entries not in ``use``."""
     if k <= 1:
@@ -357,8 +358,7 @@ def _ring_smooth(cloud: PointCloud, x: np.ndarray, use: np.ndarray, k: int) -> n
     idx = np.flatnonzero(use)
     if len(idx) < 2 * k:
         return out
-    org = cloud.origins[0, :2] if cloud.origins is not None else np.zeros(2)
-    az = np.arctan2(cloud.xyz[idx, 1] - org[1], cloud.xyz[idx, 0] - org[0])
+    az = np.arctan2(cloud.xyz[idx, 1] - origin_xy[1], cloud.xyz[idx, 0] - origin_xy[0])
     ring = cloud.ring[idx].astype(np.int64)
     order = np.lexsort((az, ring))
     v, rg, a = x[idx][order], ring[order], az[order]
@@ -913,7 +913,7 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     walk &= ~road
     if cfg.material_labels:
         mat = material_labels(cloud, hroad, is_ground, flat, inside, road, walk, cfg,
-                              resolution=frame.resolution)
+                              resolution=frame.resolution, origin_xy=tuple(origins[0, :2]))
         if mat is not None:
             # material only adds what the march left unknown, except that the march's walkway
             # of other-ground material stops being walkway (it stays observed)
