@@ -43,10 +43,11 @@ class GroundConfig:
     smooth_cells: float = 1.0
     #: points within this of the surface are ground returns, metres
     ground_tol_m: float = 0.2
-    #: ground rises at most this much per metre away from the vehicle (plus ``reject_m`` per
-    #: cell): cells whose lowest points lie higher than any ground path from the vehicle could
-    #: climb are walls or car roofs seen over an occluder (a block of such cells lifts its own
-    #: smoothed neighbourhood, so the test above keeps it); 0 disables
+    #: ground rises at most this much per metre away from the vehicle (a cell's candidate may
+    #: lie up to ``reject_m`` above that bound without raising it): cells whose lowest points
+    #: lie higher than any ground path from the vehicle could climb are walls or car roofs seen
+    #: over an occluder (a block of such cells lifts its own smoothed neighbourhood, so the
+    #: ``reject_m`` test alone keeps it); 0 disables
     max_slope: float = 0.15
     iterations: int = 3
     seed: int = 0
@@ -179,13 +180,14 @@ def _reachable(low_res: np.ndarray, have: np.ndarray, n: int, origin: float, cfg
                origin_xy) -> np.ndarray:
     """Cells whose ground candidate a path of bounded slope from the vehicle can reach.
 
-    ``bound`` is the highest ground a path from the cells around the sensor can have reached
-    at each cell, rising ``max_slope`` per metre (a diagonal step counts as one cell); an
-    accepted cell lower than that pins the bound to its own height, so a path follows the
-    real ground, and the bound never climbs faster than the slope (a ramp of car bodies
-    cannot lift it onto a wall). A cell is accepted when its candidate lies within
-    ``reject_m`` of the bound. Returns (n, n) bool,
-    True also where there is no candidate.
+    ``bound`` is how high the ground may be at each cell: it starts at the candidates of the
+    cells near the sensor that lie on the coarse plane and grows outwards, each cell's bound
+    being the lowest bound among its 3 x 3 neighbourhood plus ``max_slope * cell_m`` (a
+    diagonal step counts as one cell); an accepted cell lower than that pins the bound to its
+    own height, so a path follows the real ground, and the bound never climbs faster than the
+    slope (a ramp of car bodies cannot lift it onto a wall). A cell is accepted when its
+    candidate lies at most ``reject_m`` above the bound. Returns (n, n) bool, True also where
+    there is no candidate (and everywhere when no cell near the sensor is on the plane).
     """
     from scipy.ndimage import minimum_filter
 

@@ -147,7 +147,8 @@ def _line_fill(x0, y0, x1, y1, paint3: np.ndarray, seen3: np.ndarray) -> float:
 
 def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: MarkingConfig | None = None,
                     boundary: np.ndarray | None = None) -> Markings:
-    """Paint cells -> divider / crossing / stop-line layers (all (H, W) bool).
+    """Paint cells -> divider / crossing / stop-line layers (all (H, W) bool) and, with
+    ``config.evidence == "expected"``, their float32 class evidence (``Markings.evidence``).
 
     ``boundary``: optional (H, W) bool, cells known to be the road's edge or beyond it
     (curbs, observed non-road); dividers within ``edge_line_m`` of it are edge lines.
@@ -218,9 +219,9 @@ def detect_markings(stats, road: np.ndarray, *, frame: EgoFrame, config: Marking
         if length >= cfg.divider_min_px:
             fill = _line_fill(x0, y0, x1, y1, paint3, seen3)
             if fill >= cfg.divider_fill:
-                cv2.line(divider, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
                 line = np.zeros((H, W), np.uint8)
                 cv2.line(line, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
+                divider |= line
                 np.maximum(div_fill, line.astype(np.float32) * min(fill, 1.0), out=div_fill)
                 kept.append((x0, y0, x1, y1))
     divider_b = divider.astype(bool) & near_road & ~crossing
