@@ -242,8 +242,9 @@ def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not(eviden
 
     town = _street(edge_lines=True)
     pose = Pose2D(0.0, -2.0, 0.0)
+    cloud = simulate_sweep(town, pose, rng=np.random.default_rng(4))
     cfg = LidarBEVConfig(markings=MarkingConfig(evidence=evidence))
-    out = lidar_bev(simulate_sweep(town, pose, rng=np.random.default_rng(4)), frame=FRAME, config=cfg)
+    out = lidar_bev(cloud, frame=FRAME, config=cfg)
     ego = FRAME.pixel_centers_ego()
     ev = out.raster.layer("divider")
     div = ev > 0
@@ -267,8 +268,7 @@ def test_simulated_dashed_centre_line_is_a_divider_and_edge_lines_are_not(eviden
         assert len(gaps) >= 20 and np.all((gaps > 0.2) & (gaps < 0.6)), np.unique(gaps)
         assert np.array_equal(out.markings.divider, ev >= 0.5)
     with pytest.raises(ValueError, match="evidence"):
-        lidar_bev(simulate_sweep(town, pose, rng=np.random.default_rng(4)), frame=FRAME,
-                  config=LidarBEVConfig(markings=MarkingConfig(evidence="dots")))
+        lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(markings=MarkingConfig(evidence="dots")))
 
 
 def test_material_labels_tell_walkway_from_verge_and_step_aside_without_contrast():
@@ -283,8 +283,8 @@ def test_material_labels_tell_walkway_from_verge_and_step_aside_without_contrast
     plain = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material_labels=False)).raster
     mat = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material_labels=True)).raster
     walk_on_verge = lambda b: int(((b.layer("walkway") >= 0.5) & verge).sum())
-    # the verge is raised like the sidewalk (3 cm lower) but darker: material takes a quarter
-    # of the geometry's walkway off it (measured 444 -> 307 cells) and keeps the street
+    # the verge is raised like the sidewalk (3 cm lower) but darker: material takes ~30 % of
+    # the geometry's walkway off it (measured 444 -> 307 cells) and keeps the street
     assert walk_on_verge(mat) <= 0.8 * walk_on_verge(plain), (walk_on_verge(plain), walk_on_verge(mat))
     assert _iou_valid(mat, gt, "drivable_area") >= 0.85 and _iou_valid(mat, gt, "walkway") >= 0.4
     # a sensor whose sidewalk looks like its asphalt: the gate leaves the geometry alone
@@ -419,7 +419,8 @@ def test_av2_real_sweep_drivable_iou_does_not_regress():
     out = lidar_bev(read_point_cloud(av2 / "derived" / f"{ts}.npz"), frame=FRAME)
     gt = render_vector_query(read_vector_map(next((av2 / "map").glob("log_map_archive_*.json"))), pose, FRAME)
     p, g = out.raster.layer("drivable_area") >= 0.5, gt.layer("drivable_area") >= 0.5
-    # measured 0.94 (valid) / 0.36 (full) / precision 0.98; prototype: 0.17
+    # measured 0.91 (valid) / 0.37 (full) / precision 0.95 (0.94 / 0.36 / 0.98 before the
+    # material labels, which pass their gate on this sweep); prototype: 0.17
     assert _iou_valid(out.raster, gt, "drivable_area") >= 0.85
     assert (p & g).sum() / max((p | g).sum(), 1) >= 0.32
     assert (p & g).sum() / p.sum() >= 0.9
@@ -442,7 +443,7 @@ def test_nuscenes_keyframe_drivable_iou_does_not_regress():
     pose = Pose2D.from_matrix(np.asarray(calib["ego2global"]))
     vmap = read_vector_map(nus / "maps" / "onenorth_drivable_area.json", "geojson", default_class="drivable_area")
     gt = render_vector_query(vmap, pose, FRAME)
-    # measured 0.87 (valid), precision 0.91
+    # measured 0.88 (valid), precision 0.91
     assert _iou_valid(out.raster, gt, "drivable_area") >= 0.8
 
 
