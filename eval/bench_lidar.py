@@ -195,7 +195,7 @@ def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 
 def bench_sim_localization(n: int, *, seeds=(11, 12, 13, 14), rng_seed: int = 0, frames=(1, 2, 4),
                            step_m: float = 5.0, conditions=(False, True), variants=None,
                            sim_config=None, diagnostics: bool = True):
-    """R@1m/2m/5m of raw simulated sweeps, 1/2/4 accumulated, for each front-end variant.
+    """R@1m/2m/5m of raw simulated sweeps, ``frames`` of them accumulated, for each front-end variant.
 
     Every sample draws a pose, its 500 m window (paper rule) and the ``max(frames) - 1``
     earlier poses along the road (``trajectory_back``, ``step_m`` apart) once; each
@@ -626,8 +626,9 @@ def main(argv=None) -> int:
     ap.add_argument("--loc-samples", type=int, default=40, help="simulated localization poses per condition")
     ap.add_argument("--frames", default="1,2,4,8", help="accumulated sweeps of the simulated localization rows")
     ap.add_argument("--sensors", default="32,64",
-                    help="simulated sensors of the localization rows: 32 (dry and rain, every front-end "
-                         "variant) and/or 64 (HDL-64E like, dry, default front end)")
+                    help="simulated sensors of the localization rows: the 32-beam rows (dry and rain, every "
+                         "front-end variant) always run; listing 64 adds the HDL-64E like rows (dry, default "
+                         "front end), e.g. --sensors 32 leaves them out")
     ap.add_argument("--extra-64-rain", action="store_true",
                     help="only the 64-beam rain localization rows (a supplement table; use another --out)")
     ap.add_argument("--notes-only", action="store_true",
@@ -679,9 +680,9 @@ def main(argv=None) -> int:
             r["sensor"] = "32 beams"
         if n_loc and "64" in args.sensors.split(","):
             # the 64-beam sensor: dry only, the default front end and its truth-in-mask diagnostic
-            r64 = bench_sim_localization(n_loc, frames=frames, variants={"default": {}}, conditions=(False,),
-                                         sim_config=SimLidarConfig.hdl64())
-            loc_rows += [dict(r, sensor="64 beams") for r in r64]
+            loc64 = bench_sim_localization(n_loc, frames=frames, variants={"default": {}}, conditions=(False,),
+                                           sim_config=SimLidarConfig.hdl64())
+            loc_rows += [dict(r, sensor="64 beams") for r in loc64]
         lines += ["## Simulated lidar in synthetic towns", "",
                   "Sensors: default 32 beams (HDL-32E like nuScenes': -30..+10 deg, 0.3 deg azimuth, ~35k "
                   "returns); *64 beams*: `SimLidarConfig.hdl64()` (HDL-64E / Argoverse 2 like: -24.9..+2 deg, "
