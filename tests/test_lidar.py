@@ -117,12 +117,17 @@ def test_ply_with_open3d(tmp_path):
 
 
 # --- ground ---------------------------------------------------------------------------
+def _disc_xy(rng, n, r_max):
+    """x, y of ``n`` returns spread uniformly over the area 2 m < r < ``r_max`` around the sensor."""
+    r = np.sqrt(rng.uniform(4, r_max ** 2, n))
+    a = rng.uniform(-np.pi, np.pi, n)
+    return r * np.cos(a), r * np.sin(a)
+
+
 def test_ground_follows_slope_and_camber():
     rng = np.random.default_rng(3)
     n = 40000
-    r = np.sqrt(rng.uniform(4, 45 ** 2, n))
-    a = rng.uniform(-np.pi, np.pi, n)
-    x, y = r * np.cos(a), r * np.sin(a)
+    x, y = _disc_xy(rng, n, 45)
 
     def true_z(x, y):  # 6 % climb, 2.5 % camber to both sides, a crest
         return 0.06 * x - 0.025 * np.abs(y) - 0.0006 * x ** 2
@@ -148,9 +153,8 @@ def test_ground_does_not_climb_onto_walls_seen_over_an_occluder():
     # only a building's wall (1.9-4 m) is seen there, with no ground return in front of it
     rng = np.random.default_rng(1)
     n = 30000
-    r = np.sqrt(rng.uniform(4, 40 ** 2, n))
-    a = rng.uniform(-np.pi, np.pi, n)
-    x, y, z = r * np.cos(a), r * np.sin(a), rng.normal(0, 0.02, n)
+    x, y = _disc_xy(rng, n, 40)
+    z = rng.normal(0, 0.02, n)
     hidden = (y < -3) & (x > -25) & (x < 5)
     m = 6000
     wall = np.c_[rng.uniform(-25, 5, m), rng.uniform(-14, -4, m), rng.uniform(1.9, 4.0, m)]
