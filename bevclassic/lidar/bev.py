@@ -349,9 +349,9 @@ def material_labels(cloud: PointCloud, hroad: np.ndarray, is_ground: np.ndarray,
 
 def _ring_smooth(cloud: PointCloud, x: np.ndarray, use: np.ndarray, k: int, origin_xy) -> np.ndarray:
     """Running mean of ``x`` over ``k`` consecutive ``use`` returns of the same ring, ordered by
-    azimuth around the sensor at ``origin_xy`` (an even ``k`` averages ``k + 1``); a return whose window would
-    run past either end of its ring or span more than 2 deg of azimuth keeps its own value, as
-    do the entries not in ``use``."""
+    azimuth around the sensor at ``origin_xy`` (an even ``k`` averages ``k + 1``); a return
+    whose window would run past either end of its ring or span more than 2 deg of azimuth
+    keeps its own value, as do the entries not in ``use``."""
     if k <= 1:
         return x
     out = x.copy()
