@@ -620,7 +620,8 @@ def rewrite_notes(path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer samples and windows")
-    ap.add_argument("--out", default=str(REPO / "eval" / "results" / "lidar.md"))
+    ap.add_argument("--out", default=None,
+                    help="results file (default eval/results/lidar.md, or lidar_64rain.md with --extra-64-rain)")
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--skip-loc", action="store_true", help="no localization runs")
     ap.add_argument("--loc-samples", type=int, default=40, help="simulated localization poses per condition")
@@ -630,10 +631,15 @@ def main(argv=None) -> int:
                          "front-end variant) always run; listing 64 adds the HDL-64E like rows (dry, default "
                          "front end), e.g. --sensors 32 leaves them out")
     ap.add_argument("--extra-64-rain", action="store_true",
-                    help="only the 64-beam rain localization rows (a supplement table; use another --out)")
+                    help="only the 64-beam rain localization rows (a supplement table, written to "
+                         "lidar_64rain.md unless --out says otherwise)")
     ap.add_argument("--notes-only", action="store_true",
                     help="only rewrite the 'Reading the numbers' section of --out (no measurements)")
     args = ap.parse_args(argv)
+    if args.out is None:
+        # the supplement must not replace the main table by default
+        name = "lidar_64rain.md" if args.extra_64_rain else "lidar.md"
+        args.out = str(REPO / "eval" / "results" / name)
     if args.notes_only:
         rewrite_notes(Path(args.out))
         return 0
