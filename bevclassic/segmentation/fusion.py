@@ -31,16 +31,16 @@ Where the lidar observed the ground, the camera's road reading counts at most
 then stands against the camera's "not road", and its "not road" (-3.05) against the
 camera's "road". The simulated tables say the camera's "not road" (-1.55) should win
 there; on the real nuScenes keyframe it erased the lidar's road (lidar road IoU 0.876,
-fused 0.717 on the same cells) and on the tuning towns the cap changed nothing (0 / 0
-paired samples of 180; see ``camera_notes.md``, round 3b).
+fused 0.717 on the same cells) and on the tuning towns the cap lost nothing (paired
+samples of 180: 0 won / 0 lost with camera_shadow, 2 / 0 without; ``camera_notes.md``, round 3b).
 
 The lidar also helps the camera *before* fusion: its occupied cells (and their
 shadows) are removed from the IPM, and its flat ground seeds the camera's road
 colour model. Optionally (``camera_shadow``, off by default) the ground the occupancy
 mask removed is segmented again without the mask and adds its own, much weaker,
-measured evidence there (road LLR +1.17 / -0.14 by day). On the tuning towns it added
-1-3 samples of 180 (not significant); on the real keyframe it put 3,200 px of false
-road beside the road (IoU 0.18 there), so it is off.
+measured evidence there (road LLR +1.17 / -0.14 by day). On the tuning towns it won
+a net 2-4 samples of 180 (not significant); on the real keyframe it put 3,200 px of
+false road beside the road (IoU 0.18 there), so it is off.
 
 Default tables (:class:`ContextEvidence` per context; ``(LLR+, LLR-)`` per class), from
 ``.venv/bin/python eval/bench_camera.py --calibrate 5,6,7 --poses 20`` (``camera_calibration.md``):
