@@ -63,3 +63,27 @@ def test_quality_follows_light_and_viewing_distance():
     assert ahead.sum() > 50 and behind.sum() > 50
     assert np.median(_box(night.quality, 5.0, 12.0, -3.0, 3.0)[ahead]) > 0.8
     assert np.median(_box(night.quality, -15.0, -8.0, -3.0, 3.0)[behind]) < 0.3
+
+
+def test_snr_does_not_depend_on_the_exposure_gain():
+    """A camera at half exposure, brought back by the mosaic's gain compensation, has the
+    same signal-to-noise as at full exposure (its noise is gained with its brightness)."""
+    from bevclassic.camera.ipm import block_reduce
+    from bevclassic.camera.simulate import simulate_cameras
+    from bevclassic.synth import make_town, sample_drive_pose
+
+    town = make_town(4, size_m=300.0)
+    pose = sample_drive_pose(town, np.random.default_rng(0))
+    rig = sim_rig(scale=0.3)
+    images = [s.image for s in simulate_cameras(town, pose, night=False, rng=np.random.default_rng(1), rig=rig)]
+    dark = [(images[0].astype(np.float32) * 0.5 + 0.5).astype(np.uint8)] + images[1:]
+    config = IPMConfig(fine_factor=2, gain_compensation=True)
+    full, half = ipm_mosaic(images, rig, FRAME, config=config), ipm_mosaic(dark, rig, FRAME, config=config)
+    assert half.gains[0] > 1.5  # the dark camera was gained back up
+    q_full = camera_quality(full, images, max_range_m=35.0)
+    q_half = camera_quality(half, dark, max_range_m=35.0)
+    from_cam0 = (block_reduce((half.source == 0).astype(np.float32), 2) == 1) & (q_full.quality > 0)
+    assert from_cam0.sum() > 500
+    # measured: 59 at full exposure, 56 at half (100 before the noise was gain-scaled)
+    ratio = np.median(q_half.snr[from_cam0]) / np.median(q_full.snr[from_cam0])
+    assert ratio == pytest.approx(1.0, abs=0.15), ratio

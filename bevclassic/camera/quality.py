@@ -4,7 +4,8 @@ The context label (day / night / rain) says what to expect; the images say what
 this sample actually got. Two cues, both on the query canvas:
 
 * signal-to-noise: the mosaic's brightness at a ground pixel over the sensor noise
-  of the camera that saw it. The noise is estimated per image (:func:`noise_sigma`,
+  of the camera that saw it, times the exposure gain the mosaic applied to that
+  camera (so the ratio does not depend on the gain). The noise is estimated per image (:func:`noise_sigma`,
   Immerkaer's Laplacian estimator made robust with the median), so a dark, noisy
   night frame scores low except in headlight and street-light pools, and a sunny
   frame scores high everywhere, whatever the label said;
@@ -65,7 +66,7 @@ class CameraQuality:
     Attributes
     ----------
     quality : (H, W) float32 in [0, 1], ``snr_weight * range_weight`` (0 where unobserved).
-    snr : (H, W) float32, brightness over the noise of the camera that saw the pixel.
+    snr : (H, W) float32, brightness over the (gain-scaled) noise of the camera that saw the pixel.
     distance : (H, W) float32, ground distance to the nearest camera that saw it, metres.
     noise : (n_cameras,) float, each image's noise std (0-1 scale).
     """
@@ -124,7 +125,9 @@ def camera_quality(ipm: IPMResult, images, *, max_range_m: float,
     if len(noise) != len(ipm.views):
         raise ValueError(f"{len(noise)} images for {len(ipm.views)} camera views")
     v = ipm.valid.astype(np.float32)
-    sig = np.where(ipm.source >= 0, noise[np.clip(ipm.source, 0, None)] if len(noise) else 1.0, 1.0)
+    # the mosaic's brightness carries each camera's exposure gain, and so does its noise
+    noise_mosaic = noise * np.asarray(ipm.gains, float)
+    sig = np.where(ipm.source >= 0, noise_mosaic[np.clip(ipm.source, 0, None)] if len(noise) else 1.0, 1.0)
     snr_fine = ipm.rgb.mean(axis=-1) / sig.astype(np.float32)
     dist_fine = np.full(fine.shape, np.inf, np.float32)
     for view in ipm.views:
