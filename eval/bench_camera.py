@@ -482,7 +482,8 @@ def main(argv=None) -> int:
     ap.add_argument("--town-seed", type=int, default=3)
     ap.add_argument("--calibrate", metavar="SEEDS", default=None,
                     help="instead of the benchmark: measure the fusion's evidence tables on these tuning "
-                         "town seeds (e.g. 5,6,7) and write them to --out (default camera_calibration.md)")
+                         "town seeds (e.g. 5,6,7) and write them to --out (default camera_calibration.md); "
+                         "the camera_shadow rows need --fusion-set camera_shadow=true")
     ap.add_argument("--skip-sim", action="store_true")
     ap.add_argument("--no-localize", action="store_true", help="skip the localization table")
     ap.add_argument("--workers", type=int, default=1, help="process pool size for the simulated part")

@@ -55,7 +55,7 @@ def camera_panels(camera: "CameraOutput", *, lidar: "BEVRaster | None" = None,
     camera : CameraOutput (from ``CameraSegmenter.run`` or ``FusionSegmenter.run().camera``)
     lidar, fused : BEVRaster, optional; added as panels when given.
     quality : CameraQuality, optional; the fusion's per-pixel camera quality (grey = trust
-        0 to 1, blue = unobserved) as the ``camera_quality`` panel.
+        0 to 1, ``UNSEEN`` slate = unobserved) as the ``camera_quality`` panel.
     size : longest side of each panel in pixels.
 
     Returns

@@ -31,19 +31,22 @@ Where the lidar observed the ground, the camera's road reading counts at most
 then stands against the camera's "not road", and its "not road" (-3.05) against the
 camera's "road". The simulated tables say the camera's "not road" (-1.55) should win
 there; on the real nuScenes keyframe it erased the lidar's road (lidar road IoU 0.876,
-fused 0.717 on the same cells) and on the tuning towns the cap lost nothing (paired
-samples of 180: 0 won / 0 lost with camera_shadow, 2 / 0 without; ``camera_notes.md``, round 3b).
+fused 0.717 on the same cells) and on the tuning towns the cap lost nothing (180
+samples: 0 won / 0 lost with camera_shadow on; with it off R@2m 0.439 -> 0.450;
+``camera_notes.md``, round 3b).
 
 The lidar also helps the camera *before* fusion: its occupied cells (and their
 shadows) are removed from the IPM, and its flat ground seeds the camera's road
 colour model. Optionally (``camera_shadow``, off by default) the ground the occupancy
 mask removed is segmented again without the mask and adds its own, much weaker,
 measured evidence there (road LLR +1.17 / -0.14 by day). On the tuning towns it won
-a net 2-4 samples of 180 (not significant); on the real keyframe it put 3,200 px of
-false road beside the road (IoU 0.18 there), so it is off.
+a net 2-4 samples of 180 (not significant); on the real keyframe it added 3,200 px to
+the fused BEV at road IoU 0.18 (2,785 false road px), so it is off.
 
 Default tables (:class:`ContextEvidence` per context; ``(LLR+, LLR-)`` per class), from
-``.venv/bin/python eval/bench_camera.py --calibrate 5,6,7 --poses 20`` (``camera_calibration.md``):
+``.venv/bin/python eval/bench_camera.py --calibrate 5,6,7 --poses 20`` (``camera_calibration.md``;
+measured while ``camera_shadow`` was on by default: its rows now need
+``--fusion-set camera_shadow=true``, which leaves the other rows unchanged):
 
 ======== ============= ============== ============== ============== ============== ==============
 context  input         drivable_area  walkway        ped_crossing   stop_line      divider
@@ -173,7 +176,8 @@ def likelihood_ratios(counts, *, min_positive: int = 50, min_said: int = 20) -> 
 
     Returns
     -------
-    (LLR+, LLR-), natural log, Laplace-smoothed rates, clipped to LLR+ >= 0 >= LLR-.
+    (LLR+, LLR-), natural log, Laplace-smoothed rates, clipped to LLR+ >= 0 >= LLR- and
+    rounded to 0.01 (the precision of the tables).
     """
     tp, fn, fp, tn = (float(x) for x in counts)
     if tp + fn < min_positive or tp + fp < min_said:
@@ -202,7 +206,7 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
     capped : (H, W) bool, optional; the pixels where ``caps`` apply.
     caps : {name: {class: cap}}, optional; on ``capped`` pixels that sensor's reading of
         that class adds at most ``cap`` log-odds either way (e.g. the camera's road where
-        the lidar observed the ground).
+        the lidar observed the ground); ignored without ``capped``.
 
     Returns
     -------
