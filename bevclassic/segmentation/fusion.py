@@ -337,6 +337,10 @@ class FusionSegmenter:
                 self._lidar = _DirectLidar(self.frame)
         return self._lidar
 
+    def _quality(self, cam: CameraOutput) -> CameraQuality:
+        return camera_quality(cam.ipm, cam.images, max_range_m=self.config.camera.ipm.max_range_m,
+                              config=self.config.quality)
+
     def segment(self, inputs: SensorInput) -> BEVRaster:
         return self.run(inputs).bev
 
@@ -348,6 +352,7 @@ class FusionSegmenter:
         ctx = context_name(inputs.context)
         table: ContextEvidence = getattr(self.config, ctx)
         rasters: dict[str, BEVRaster] = {}
+        qmap: dict[str, np.ndarray] = {}  # per-pixel quality of the camera inputs
         lidar_bev = occ = cam = shadow = quality = None
         if has_lidar:
             lidar_bev = self._lidar_segmenter().segment(inputs)
@@ -364,9 +369,9 @@ class FusionSegmenter:
             cam = self.camera.run(inputs, obstacle_height=occ.obstacle_height if use_occ else None,
                                   obstacle_bottom=occ.obstacle_bottom if use_occ else None, seed=seed)
             rasters["camera"] = cam.bev
-            max_range = self.config.camera.ipm.max_range_m
             if self.config.camera_quality:
-                quality = camera_quality(cam.ipm, cam.images, max_range_m=max_range, config=self.config.quality)
+                quality = self._quality(cam)
+                qmap["camera"] = quality.quality
             if use_occ and self.config.camera_shadow:
                 plain = self.camera.run(inputs, seed=seed)
                 hidden = plain.bev.valid & ~cam.bev.valid
@@ -374,19 +379,13 @@ class FusionSegmenter:
                                    plain.bev.frame, hidden)
                 rasters["camera_shadow"] = shadow
                 if self.config.camera_quality:
-                    q_plain = camera_quality(plain.ipm, plain.images, max_range_m=max_range,
-                                             config=self.config.quality)
-        qmap = None
-        if quality is not None:
-            qmap = {"camera": quality.quality}
-            if shadow is not None:
-                qmap["camera_shadow"] = q_plain.quality
+                    qmap["camera_shadow"] = self._quality(plain).quality
         tables = {"lidar": table.lidar, "camera": table.camera, "camera_shadow": table.camera_shadow}
         capped = caps = None
         if lidar_bev is not None and self.config.camera_road_cap is not None:
             capped = rasters["lidar"].valid
             caps = {n: {"drivable_area": self.config.camera_road_cap} for n in ("camera", "camera_shadow")}
-        bev = fuse_evidence(rasters, tables, min_evidence=self.config.min_evidence, quality=qmap,
+        bev = fuse_evidence(rasters, tables, min_evidence=self.config.min_evidence, quality=qmap or None,
                             capped=capped, caps=caps)
         return FusionOutput(bev, lidar_bev, cam, occ, ctx, quality, shadow)
 
