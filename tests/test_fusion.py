@@ -234,3 +234,21 @@ def test_camera_panels_for_bev_command(simulated_sample, tmp_path):
     files = bev_panels(inputs, tmp_path, args=None)
     assert {p.name for p in files} == {f"camera_{k}.png" for k in pics}
     assert all(p.is_file() for p in files)
+
+
+def test_thresholds_that_would_give_silently_wrong_rasters_are_rejected():
+    # a negative cap clipped every capped camera road reading to -cap (np.clip with
+    # min > max), and min_evidence <= 0 made pixels no sensor observed valid
+    with pytest.raises(ConfigError, match="camera_road_cap"):
+        create("segmenter", "fusion", {"camera_road_cap": -1.0})
+    for bad in (0.0, -0.5, float("nan")):
+        with pytest.raises(ConfigError, match="min_evidence"):
+            create("segmenter", "fusion", {"min_evidence": bad})
+    create("segmenter", "fusion", {"camera_road_cap": None})  # no cap is allowed
+    lidar, camera = _raster(1.0, slice(0, 2)), _raster(0.0, slice(0, 4))
+    tables = {"lidar": ClassEvidence(drivable_area=(1.2, -3.0)), "camera": ClassEvidence(drivable_area=(3.6, -1.5))}
+    with pytest.raises(ValueError, match=r"caps\['camera'\]\['drivable_area'\]"):
+        fuse_evidence({"lidar": lidar, "camera": camera}, tables, capped=lidar.valid,
+                      caps={"camera": {"drivable_area": -1.0}})
+    with pytest.raises(ValueError, match="min_evidence"):
+        fuse_evidence({"lidar": lidar}, tables, min_evidence=0.0)

@@ -186,6 +186,15 @@ def likelihood_ratios(counts, *, min_positive: int = 50, min_said: int = 20) -> 
     return (round(max(0.0, float(np.log(tpr / fpr))), 2), round(min(0.0, float(np.log((1 - tpr) / (1 - fpr)))), 2))
 
 
+def _check_thresholds(min_evidence: float, cap: float | None, cap_name: str) -> None:
+    # min_evidence <= 0 would make every pixel valid, also where no sensor looked; a
+    # negative cap would clip every capped reading to -cap (np.clip with min > max)
+    if not min_evidence > 0:
+        raise ValueError(f"min_evidence must be > 0, got {min_evidence!r}")
+    if cap is not None and not cap >= 0:
+        raise ValueError(f"{cap_name} (a log-odds cap) must be >= 0, got {cap!r}")
+
+
 def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence], *,
                   classes=CLASSES, min_evidence: float = 0.5,
                   quality: dict[str, np.ndarray] | None = None,
@@ -198,15 +207,15 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
     rasters : {name: BEVRaster}, same frame (e.g. "lidar", "camera", "camera_shadow").
     tables : {name: ClassEvidence}; a raster without a table raises ValueError.
     classes : output classes.
-    min_evidence : a class is decided at a pixel where ``|l_c|`` reaches this (log-odds;
+    min_evidence : a class is decided at a pixel where ``|l_c|`` reaches this (log-odds, > 0;
         0.5 = posterior 0.62 / 0.38 under a flat prior); the pixel is valid where some
         class is decided.
     quality : {name: (H, W) float in [0, 1]}, optional; scales that sensor's readings
         per pixel (0 = that pixel of the sensor counts as unobserved).
     capped : (H, W) bool, optional; the pixels where ``caps`` apply.
     caps : {name: {class: cap}}, optional; on ``capped`` pixels that sensor's reading of
-        that class adds at most ``cap`` log-odds either way (e.g. the camera's road where
-        the lidar observed the ground); ignored without ``capped``.
+        that class adds at most ``cap`` (>= 0) log-odds either way (e.g. the camera's road
+        where the lidar observed the ground); ignored without ``capped``.
 
     Returns
     -------
@@ -215,6 +224,10 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
     """
     if not rasters:
         raise ValueError("fuse_evidence needs at least one sensor raster")
+    _check_thresholds(min_evidence, None, "")
+    for name, by_class in (caps or {}).items():
+        for c, cap in by_class.items():
+            _check_thresholds(min_evidence, cap, f"caps[{name!r}][{c!r}]")
     frame = next(iter(rasters.values())).frame
     logodds = np.zeros((len(classes),) + frame.shape, np.float32)
     said = np.zeros(logodds.shape, bool)  # some sensor with a table entry looked
@@ -292,10 +305,10 @@ class FusionSegmenter:
         camera_shadow : also segment the images without the lidar mask and add that
             evidence (``camera_shadow`` table) on the ground the mask removed. Off: it
             over-calls road on real images (module docstring).
-        min_evidence : |log-odds| needed to decide a class at a pixel (see
+        min_evidence : |log-odds| (> 0) needed to decide a class at a pixel (see
             :func:`fuse_evidence`); a pixel is valid where some class is decided.
         camera_road_cap : where the lidar observed the ground, the camera's
-            drivable_area reading adds at most this many log-odds either way (None: no
+            drivable_area reading adds at most this many log-odds (>= 0) either way (None: no
             cap), so the lidar decides the road surface it measured.
         camera_quality : scale the camera's evidence per pixel by its measured quality.
         quality : the quality's options (:class:`~bevclassic.camera.quality.QualityConfig`).
@@ -318,6 +331,9 @@ class FusionSegmenter:
         camera_road_cap: float | None = 1.0
         camera_quality: bool = True
         quality: QualityConfig = field(default_factory=QualityConfig)
+
+        def __post_init__(self):
+            _check_thresholds(self.min_evidence, self.camera_road_cap, "camera_road_cap")
 
     def __init__(self, config: "FusionSegmenter.Config"):
         self.config = config
