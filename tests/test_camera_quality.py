@@ -87,3 +87,12 @@ def test_snr_does_not_depend_on_the_exposure_gain():
     # measured: 59 at full exposure, 56 at half (100 before the noise was gain-scaled)
     ratio = np.median(q_half.snr[from_cam0]) / np.median(q_full.snr[from_cam0])
     assert ratio == pytest.approx(1.0, abs=0.15), ratio
+
+
+def test_nan_options_are_rejected():
+    # a NaN full_range_m made the quality of every observed camera pixel NaN, and the fused
+    # log-odds there with it (also where the lidar looked); a NaN noise_floor meant no floor
+    for bad in ({"full_range_m": float("nan")}, {"noise_floor": float("nan")}, {"far_weight": float("nan")},
+                {"min_snr": float("nan")}, {"full_range_m": -1.0}):
+        with pytest.raises(ValueError):
+            QualityConfig(**bad)

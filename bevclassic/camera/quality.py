@@ -55,7 +55,8 @@ class QualityConfig:
     def __post_init__(self):
         if not (0 <= self.min_snr < self.full_snr):
             raise ValueError(f"need 0 <= min_snr < full_snr, got {self.min_snr}, {self.full_snr}")
-        if not (0.0 <= self.far_weight <= 1.0) or self.full_range_m < 0 or self.noise_floor <= 0:
+        # written as "not (ok)" so that NaN, which fails every comparison, is rejected too
+        if not (0.0 <= self.far_weight <= 1.0 and self.full_range_m >= 0 and self.noise_floor > 0):
             raise ValueError("far_weight must be in [0, 1], full_range_m >= 0 and noise_floor > 0")
 
 
