@@ -252,3 +252,12 @@ def test_thresholds_that_would_give_silently_wrong_rasters_are_rejected():
                       caps={"camera": {"drivable_area": -1.0}})
     with pytest.raises(ValueError, match="min_evidence"):
         fuse_evidence({"lidar": lidar}, tables, min_evidence=0.0)
+
+
+def test_capped_mask_of_the_wrong_shape_is_rejected():
+    # it was broadcast over the canvas: one row of the lidar's cells capped every row
+    lidar, camera = _raster(1.0, slice(0, 2)), _raster(0.0, slice(0, 4))
+    tables = {"lidar": ClassEvidence(drivable_area=(1.2, -3.0)), "camera": ClassEvidence(drivable_area=(3.6, -1.5))}
+    with pytest.raises(ValueError, match="capped has shape"):
+        fuse_evidence({"lidar": lidar, "camera": camera}, tables, capped=lidar.valid[0],
+                      caps={"camera": {"drivable_area": 1.0}})

@@ -229,6 +229,9 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
         for c, cap in by_class.items():
             _check_thresholds(min_evidence, cap, f"caps[{name!r}][{c!r}]")
     frame = next(iter(rasters.values())).frame
+    if capped is not None and np.shape(capped) != frame.shape:
+        # np.where would broadcast e.g. one row of it over the canvas without a word
+        raise ValueError(f"capped has shape {np.shape(capped)}, expected {frame.shape}")
     logodds = np.zeros((len(classes),) + frame.shape, np.float32)
     said = np.zeros(logodds.shape, bool)  # some sensor with a table entry looked
     for name, r in rasters.items():
