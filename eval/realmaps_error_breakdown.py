@@ -12,14 +12,14 @@ Usage (after the benchmark, which leaves its datasets and runs under ``--work``)
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from bevclassic.dataset import Dataset
+from bevclassic.dataset import Dataset, read_predictions
+from bevclassic.geometry import angle_diff
 
 MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe", "synthetic-town")
 # A miss beyond 10 m counts as a slide along the road when it stays within this distance
@@ -29,21 +29,15 @@ SLIDE_ACROSS_M = 2.0
 SLIDE_HEADING_DEG = 3.0
 
 
-def _predictions(run_dir: Path) -> dict[str, dict]:
-    with open(run_dir / "predictions.jsonl") as f:
-        return {d["id"]: d for d in map(json.loads, f)}
-
-
-def _errors(pred: dict, sample) -> tuple[float, float, float, float] | None:
-    """(distance, |along|, |across|, heading error mod 180 in degrees), or None if declined."""
-    if not pred.get("ok") or "pose" not in pred:
+def _errors(pred, sample) -> tuple[float, float, float, float] | None:
+    """(distance, |along|, |across|, heading error mod 180 in degrees) of a prediction in the
+    true pose's frame (along = its heading), or None if the localizer declined."""
+    if pred is None or not pred.ok or pred.pose is None:
         return None
-    t = sample.pose
-    dx, dy = pred["pose"]["x"] - t.x, pred["pose"]["y"] - t.y
-    along = dx * math.cos(t.yaw) + dy * math.sin(t.yaw)
-    across = -dx * math.sin(t.yaw) + dy * math.cos(t.yaw)
-    dyaw = abs((pred["pose"]["yaw"] - t.yaw + math.pi / 2) % math.pi - math.pi / 2)
-    return math.hypot(dx, dy), abs(along), abs(across), math.degrees(dyaw)
+    truth = sample.pose
+    ((along, across),) = truth.inverse().transform(np.array([pred.pose.xy]))
+    dyaw = abs(angle_diff(pred.pose.yaw, truth.yaw))
+    return math.hypot(along, across), abs(along), abs(across), math.degrees(min(dyaw, math.pi - dyaw))
 
 
 def main(argv=None) -> int:
@@ -60,10 +54,10 @@ def main(argv=None) -> int:
             data = work / "data" / f"{name}_{level}_n{args.samples}"
             if not (run / "predictions.jsonl").is_file():
                 continue
-            preds, ds = _predictions(run), Dataset(data)
+            preds, ds = read_predictions(run / "predictions.jsonl"), Dataset(data)
             declined, along, across, far, slides = 0, [], [], 0, 0
             for sample in ds:
-                e = _errors(preds[sample.id], sample)
+                e = _errors(preds.get(sample.id), sample)
                 if e is None:
                     declined += 1
                     continue
@@ -80,13 +74,13 @@ def main(argv=None) -> int:
     data = work / "data" / f"nuscenes-hollandvillage_noisy_n{args.samples}"
     run = work / "runs" / "nuscenes-hollandvillage_noisy_fast"
     if (run / "predictions.jsonl").is_file():
-        preds, ds = _predictions(run), Dataset(data)
+        preds, ds = read_predictions(run / "predictions.jsonl"), Dataset(data)
         missed, others = [], []
         for sample in ds:
             q = ds.load_query(sample)
             drivable = q.layers[list(q.classes).index("drivable_area")] > 0.5
             share = float(drivable[q.valid].mean()) if q.valid.any() else 0.0
-            e = _errors(preds[sample.id], sample)
+            e = _errors(preds.get(sample.id), sample)
             (others if e is not None and e[0] <= 10.0 else missed).append(share)
         print(f"\nnoisy Holland Village, drivable share of the observed query: misses (> 10 m or declined) "
               f"n={len(missed)} median {np.median(missed):.2f}; the others n={len(others)} median "
