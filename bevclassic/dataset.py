@@ -34,7 +34,7 @@ from .raster import CLASSES, BEVRaster, MapRaster, read_bitmask_png, write_bitma
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
-    "DatasetWriter", "Prediction", "read_predictions", "PredictionWriter", "validate_dataset",
+    "DatasetWriter", "Prediction", "Hypothesis", "read_predictions", "PredictionWriter", "validate_dataset",
     "read_jsonl",
 ]
 
@@ -527,8 +527,30 @@ class DatasetWriter:
 
 # --- predictions -----------------------------------------------------------------------
 @dataclass(frozen=True)
+class Hypothesis:
+    """A pose the localizer could not rule out, with its own probability of being within 2 m."""
+
+    pose: Pose2D
+    p_2m: float
+
+    def to_dict(self) -> dict:
+        return {"pose": self.pose.to_dict(), "p_2m": float(self.p_2m)}
+
+
+def _probability(v, *, key, **where) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= float(v) <= 1.0):
+        raise InputError(f"must be a number in [0, 1], got {v!r}", key=key, **where)
+    return float(v)
+
+
+@dataclass(frozen=True)
 class Prediction:
-    """One line of predictions.jsonl."""
+    """One line of predictions.jsonl.
+
+    ``p_2m`` is the calibrated probability that ``pose`` is within 2 m of the truth
+    (None when the producer wrote none: the integrity metrics are then absent, not
+    zero); ``hypotheses`` are other poses the localizer could not rule out, best first.
+    """
 
     id: str
     cell: tuple[int, int] | None
@@ -537,6 +559,8 @@ class Prediction:
     ok: bool = True
     time_s: float = 0.0
     extra: dict = field(default_factory=dict)
+    p_2m: float | None = None
+    hypotheses: tuple[Hypothesis, ...] = ()
 
     def to_dict(self) -> dict:
         d: dict[str, Any] = {"id": self.id}
@@ -547,6 +571,10 @@ class Prediction:
         d["score"] = float(self.score)
         d["ok"] = bool(self.ok)
         d["time_s"] = float(self.time_s)
+        if self.p_2m is not None:
+            d["p_2m"] = float(self.p_2m)
+        if self.hypotheses:
+            d["hypotheses"] = [h.to_dict() for h in self.hypotheses]
         for k, v in self.extra.items():
             d.setdefault(k, v)
         return d
@@ -573,8 +601,22 @@ class Prediction:
         for k, v in (("score", score), ("time_s", time_s)):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise InputError(f"must be a number, got {v!r}", key=k, **where)
-        extra = {k: v for k, v in d.items() if k not in {"id", "cell", "pose", "score", "ok", "time_s"}}
-        return cls(d["id"], cell, pose, float(score), ok, float(time_s), extra)
+        p_2m = d.get("p_2m")
+        if p_2m is not None:
+            p_2m = _probability(p_2m, key="p_2m", **where)
+        hyps = d.get("hypotheses") or []
+        if not isinstance(hyps, list):
+            raise InputError(f"must be a list, got {type(hyps).__name__}", key="hypotheses", **where)
+        hypotheses = []
+        for i, h in enumerate(hyps):
+            key = f"hypotheses[{i}]"
+            if not isinstance(h, Mapping) or "pose" not in h:
+                raise InputError("must be an object with 'pose' and 'p_2m'", key=key, **where)
+            hypotheses.append(Hypothesis(Pose2D.from_dict(h["pose"], key=f"{key}.pose", **where),
+                                         _probability(h.get("p_2m"), key=f"{key}.p_2m", **where)))
+        extra = {k: v for k, v in d.items()
+                 if k not in {"id", "cell", "pose", "score", "ok", "time_s", "p_2m", "hypotheses"}}
+        return cls(d["id"], cell, pose, float(score), ok, float(time_s), extra, p_2m, tuple(hypotheses))
 
 
 def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dict[str, Prediction]:

@@ -83,12 +83,12 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Pre
     extra["cell_scores"] = [[_round(v, 4) for v in row] for row in cs]
     return Prediction(sample_id, result.cell, result.pose if result.ok else None,
                       score=_round(result.score) or 0.0, ok=bool(result.ok), time_s=_round(time_s) or 0.0,
-                      extra=extra)
+                      extra=extra, p_2m=_round(result.p_2m, 4) or 0.0, hypotheses=tuple(result.hypotheses))
 
 
 def _failed_prediction(sample_id: str, reason: str, *, time_s: float, cpu_s: float) -> Prediction:
     return Prediction(sample_id, None, None, score=0.0, ok=False, time_s=round(time_s, 5),
-                      extra={"reason": reason, "cpu_s": round(cpu_s, 5)})
+                      extra={"reason": reason, "cpu_s": round(cpu_s, 5)}, p_2m=0.0)
 
 
 def order_by_window(dataset: Dataset, samples: Sequence[Sample]) -> list[Sample]:

@@ -26,6 +26,7 @@ from typing import Any, Literal, Mapping, Sequence
 
 from . import registry
 from .config import from_mapping, to_mapping
+from .dataset import Hypothesis
 from .errors import ConfigError
 from .geometry import Pose2D
 from .grid import SearchGrid
@@ -161,6 +162,11 @@ class LocalizationResult:
     query : BEVRaster or None
         The (fused) query that was localized, for pictures.
     frames_used : int
+    p_2m : float in [0, 1]
+        Calibrated probability that ``pose`` (or, when not ok, the best pose found) is
+        within 2 m of the truth; 0 when no pose exists.
+    hypotheses : tuple of Hypothesis
+        Other poses that the evidence could not rule out, best first, each with its p_2m.
     """
 
     ok: bool
@@ -174,6 +180,8 @@ class LocalizationResult:
     timings: dict
     query: BEVRaster | None = None
     frames_used: int = 1
+    p_2m: float = 0.0
+    hypotheses: tuple[Hypothesis, ...] = ()
 
     @property
     def alignment(self) -> Alignment | None:
