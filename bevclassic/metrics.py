@@ -18,6 +18,15 @@ localizer's internals). Definitions, per ``dataset-format.md``:
   false).
 * Median errors (toolkit addition): median position error (m) and heading error
   (deg) over the samples with an ``ok`` pose.
+* Integrity (only where predictions carry ``p_2m``; absent, not zero, otherwise):
+  expected calibration error of ``p_2m`` against "the written pose is within 2 m"
+  over 10 equal-width bins weighted by count (:func:`reliability_bins`), over the
+  samples whose prediction carries ``p_2m``; for t in 0.5, 0.9, 0.99 the coverage
+  (fraction of all scored samples with ``p_2m >= t``) and precision (fraction of
+  those within 2 m); and "sure and wrong", the count with ``p_2m >= 0.9`` more than
+  10 m off. A declined sample that still writes a pose is judged on that pose (the
+  format lets it carry its best pose and a low ``p_2m``); one without a pose is not
+  within 2 m.
 
 Scored samples: those with a ground-truth ``pose``, restricted to ``ids`` when
 given (a ``--limit`` run scores the samples it was asked to run). Fractions are in
@@ -36,13 +45,18 @@ from .dataset import Dataset, Prediction, Sample, read_predictions
 from .geometry import angle_diff
 from .grid import SearchGrid
 
-__all__ = ["RECALL_M", "SCALE", "HEADING_DEG", "SPLITS", "SampleScore", "score_sample", "aggregate",
+__all__ = ["RECALL_M", "SCALE", "HEADING_DEG", "SPLITS", "P_THRESHOLDS", "ECE_BINS", "SampleScore",
+           "score_sample", "aggregate", "integrity", "reliability_bins", "coverage_precision_curve",
            "score", "score_files"]
 
 RECALL_M: tuple[float, ...] = (1.0, 2.0, 5.0, 10.0)
 SCALE = 200.0 / 30.0
 HEADING_DEG: tuple[float, ...] = (1.0, 3.0, 5.0)
 SPLITS: tuple[str, ...] = ("overall", "day", "night", "rain")
+P_THRESHOLDS: tuple[float, ...] = (0.5, 0.9, 0.99)
+ECE_BINS = 10
+#: a pose this far off with p_2m >= 0.9 is "sure and wrong"
+SURE_P, WRONG_M = 0.9, 10.0
 
 
 @dataclass(frozen=True)
@@ -59,6 +73,13 @@ class SampleScore:
     yaw_error_deg: float  # inf when there is no ok pose
     offset_m: float       # distance of the truth from the window centre (perturbation magnitude)
     time_s: float
+    p_2m: float | None = None  # the prediction's p_2m (None when it wrote none)
+    #: error of the written pose even when declined (inf without a pose): what p_2m is about
+    pose_error_m: float = math.inf
+
+    @property
+    def within_2m(self) -> bool:
+        return self.pose_error_m <= 2.0
 
     @property
     def top1(self) -> bool:
@@ -75,7 +96,8 @@ class SampleScore:
                 "true_cell": list(self.true_cell) if self.true_cell else None,
                 "cell": list(self.cell) if self.cell else None, "ok": self.ok,
                 "error_m": f(self.error_m), "yaw_error_deg": f(self.yaw_error_deg),
-                "offset_m": self.offset_m, "time_s": self.time_s}
+                "offset_m": self.offset_m, "time_s": self.time_s, "p_2m": self.p_2m,
+                "pose_error_m": f(self.pose_error_m)}
 
 
 def score_sample(sample: Sample, grid: SearchGrid, pred: Prediction | None) -> SampleScore:
@@ -87,13 +109,16 @@ def score_sample(sample: Sample, grid: SearchGrid, pred: Prediction | None) -> S
     offset = math.hypot(truth.x - cx, truth.y - cy)
     cell = pred.cell if pred is not None else None
     ok = bool(pred is not None and pred.ok and pred.pose is not None)
-    err = yaw = math.inf
+    err = yaw = pose_err = math.inf
+    if pred is not None and pred.pose is not None:
+        pose_err = math.hypot(pred.pose.x - truth.x, pred.pose.y - truth.y)
     if ok:
-        err = math.hypot(pred.pose.x - truth.x, pred.pose.y - truth.y)
+        err = pose_err
         yaw = math.degrees(abs(angle_diff(pred.pose.yaw, truth.yaw)))
     return SampleScore(sample.id, sample.night, sample.rain, true_cell,
                        tuple(cell) if cell is not None else None, ok, err, yaw, offset,
-                       float(pred.time_s) if pred is not None else 0.0)
+                       float(pred.time_s) if pred is not None else 0.0,
+                       pred.p_2m if pred is not None else None, pose_err)
 
 
 def _fmt_key(d: float) -> str:
@@ -115,7 +140,79 @@ def aggregate(scores: Sequence[SampleScore]) -> dict:
     okd = [s for s in scores if s.ok]
     out["median_error_m"] = float(np.median([s.error_m for s in okd])) if okd else None
     out["median_yaw_error_deg"] = float(np.median([s.yaw_error_deg for s in okd])) if okd else None
+    if any(s.p_2m is not None for s in scores):
+        out["integrity"] = integrity(scores)
     return out
+
+
+def _p_arrays(scores: Sequence[SampleScore]) -> tuple[np.ndarray, np.ndarray]:
+    """(p_2m, within 2 m) of the samples whose prediction carries p_2m."""
+    has = [s for s in scores if s.p_2m is not None]
+    return (np.array([s.p_2m for s in has], float).reshape(-1),
+            np.array([s.within_2m for s in has], bool).reshape(-1))
+
+
+def reliability_bins(p: np.ndarray, hit: np.ndarray, bins: int = ECE_BINS) -> list[dict]:
+    """Equal-width bins of ``p`` in [0, 1] (the last one closed): count, mean p, hit rate.
+
+    Parameters
+    ----------
+    p : (n,) float array of probabilities in [0, 1]
+    hit : (n,) bool array, the event ``p`` predicts (here: within 2 m)
+    """
+    p = np.asarray(p, float)
+    hit = np.asarray(hit, bool)
+    idx = np.minimum((p * bins).astype(int), bins - 1)
+    out = []
+    for b in range(bins):
+        m = idx == b
+        n = int(m.sum())
+        out.append({"lo": b / bins, "hi": (b + 1) / bins, "n": n,
+                    "mean_p": float(p[m].mean()) if n else None,
+                    "hit_rate": float(hit[m].mean()) if n else None})
+    return out
+
+
+def _ece(p: np.ndarray, hit: np.ndarray) -> float | None:
+    if len(p) == 0:
+        return None
+    return float(sum(b["n"] * abs(b["mean_p"] - b["hit_rate"]) for b in reliability_bins(p, hit)
+                     if b["n"]) / len(p))
+
+
+def integrity(scores: Sequence[SampleScore]) -> dict:
+    """The format document's integrity metrics of one split (see the module docstring).
+
+    Returns ``{"n_with_p", "ece", "brier", "at": {"0.5": {"coverage", "precision", "n"}, ...},
+    "sure_and_wrong", "reliability": [bin, ...]}``; coverage is over all scored samples,
+    precision over those at or above the threshold (None when there are none).
+    """
+    n = len(scores)
+    p, hit = _p_arrays(scores)
+    at = {}
+    for t in P_THRESHOLDS:
+        sel = p >= t
+        k = int(sel.sum())
+        at[_fmt_key(t)] = {"n": k, "coverage": (k / n) if n else None,
+                           "precision": float(hit[sel].mean()) if k else None}
+    sure_wrong = sum(1 for s in scores if s.p_2m is not None and s.p_2m >= SURE_P
+                     and not s.pose_error_m <= WRONG_M)
+    return {"n_with_p": int(len(p)), "ece": _ece(p, hit),
+            "brier": float(np.mean((p - hit) ** 2)) if len(p) else None,
+            "at": at, "sure_and_wrong": int(sure_wrong), "reliability": reliability_bins(p, hit)}
+
+
+def coverage_precision_curve(scores: Sequence[SampleScore]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(thresholds, coverage, precision) sweeping the p_2m threshold over every distinct value.
+
+    Coverage is over all scored samples; precision is NaN where nothing is covered.
+    """
+    n = max(len(scores), 1)
+    p, hit = _p_arrays(scores)
+    ts = np.unique(np.concatenate([p, [0.0, 1.0]]))
+    cov = np.array([(p >= t).sum() / n for t in ts])
+    prec = np.array([hit[p >= t].mean() if (p >= t).any() else np.nan for t in ts])
+    return ts, cov, prec
 
 
 def _split(scores: Sequence[SampleScore], name: str) -> list[SampleScore]:

@@ -129,3 +129,72 @@ def test_truth_on_the_far_edge_belongs_to_the_last_cell(tmp_path):
     row = int((s.window[3] - s.pose.y) // 50.0)
     m, _ = score(d, {"s003": Prediction("s003", (row, 9), s.pose)}, ids=["s003"])
     assert m["splits"]["overall"]["top1x1"] == 1.0 and m["splits"]["overall"]["recall_m"]["1"] == 1.0
+
+
+def _scores_with_p(ps, errs):
+    from bevclassic.metrics import SampleScore
+
+    return [SampleScore(f"s{i}", False, False, (0, 0), (0, 0), True, e, 0.0, 0.0, 0.0, p, e)
+            for i, (p, e) in enumerate(zip(ps, errs))]
+
+
+def test_integrity_metrics_against_hand_computed_values():
+    from bevclassic.metrics import aggregate
+
+    # 10 samples: p = 0.95 x 4 (3 within 2 m, one 50 m off), p = 0.55 x 2 (1 hit), p = 0.1 x 3 (0 hits),
+    # one without p_2m (counted in coverage's denominator, not in the ECE)
+    ps = [0.95] * 4 + [0.55] * 2 + [0.1] * 3 + [None]
+    errs = [0.3, 0.5, 1.9, 50.0, 1.0, 3.0, 20.0, 30.0, 40.0, 0.2]
+    agg = aggregate(_scores_with_p(ps, errs))
+    it = agg["integrity"]
+    assert it["n_with_p"] == 9
+    # bins: 0.95 -> |0.95 - 0.75| x 4, 0.55 -> |0.55 - 0.5| x 2, 0.1 -> |0.1 - 0| x 3
+    assert it["ece"] == pytest.approx((4 * 0.2 + 2 * 0.05 + 3 * 0.1) / 9)
+    assert it["at"]["0.9"] == {"n": 4, "coverage": 0.4, "precision": 0.75}
+    assert it["at"]["0.5"]["coverage"] == pytest.approx(0.6)
+    assert it["at"]["0.5"]["precision"] == pytest.approx(4 / 6)
+    assert it["at"]["0.99"] == {"n": 0, "coverage": 0.0, "precision": None}
+    assert it["sure_and_wrong"] == 1
+
+
+def test_integrity_absent_without_p_2m_and_declined_pose_is_judged():
+    from bevclassic.dataset import Prediction
+    from bevclassic.geometry import Pose2D
+    from bevclassic.metrics import aggregate, score_sample
+
+    agg = aggregate(_scores_with_p([None, None], [0.1, 5.0]))
+    assert "integrity" not in agg  # absent, not zero
+    assert agg["recall_m"]["2"] == 0.5
+
+    class _S:  # a minimal sample
+        id, night, rain, pose = "a", False, False, Pose2D(10.0, 10.0, 0.0)
+
+    from bevclassic.grid import SearchGrid
+
+    grid = SearchGrid((0.0, 0.0, 100.0, 100.0), 10)
+    declined = Prediction("a", (0, 0), Pose2D(11.0, 10.0, 0.0), ok=False, p_2m=0.2)
+    s = score_sample(_S(), grid, declined)
+    assert not s.ok and s.error_m == float("inf")  # the paper's metrics: a decline is a miss
+    assert s.within_2m and s.pose_error_m == pytest.approx(1.0)  # integrity: its pose was within 2 m
+
+
+def test_prediction_p_2m_and_hypotheses_round_trip_and_bad_values(tmp_path):
+    from bevclassic.dataset import Hypothesis, Prediction, read_predictions
+    from bevclassic.errors import InputError
+    from bevclassic.geometry import Pose2D
+
+    p = Prediction("a", (1, 2), Pose2D(1.0, 2.0, 0.5), p_2m=0.8,
+                   hypotheses=(Hypothesis(Pose2D(81.0, 2.0, 0.5), 0.1),))
+    f = tmp_path / "predictions.jsonl"
+    f.write_text(json.dumps(p.to_dict()) + "\n" + json.dumps({"id": "b", "ok": False}) + "\n")
+    got = read_predictions(f)
+    assert got["a"].p_2m == 0.8 and got["a"].hypotheses[0].pose.x == 81.0
+    assert got["a"].hypotheses[0].p_2m == 0.1 and "p_2m" not in got["a"].extra
+    assert got["b"].p_2m is None and got["b"].hypotheses == ()
+    for bad, key in [({"p_2m": 1.5}, "p_2m"), ({"p_2m": "x"}, "p_2m"),
+                     ({"hypotheses": [{"pose": {"x": 0, "y": 0, "yaw": 0}, "p_2m": -0.1}]}, "hypotheses[0].p_2m"),
+                     ({"hypotheses": {"x": 1}}, "hypotheses")]:
+        f.write_text(json.dumps({"id": "a", **bad}) + "\n")
+        with pytest.raises(InputError) as e:
+            read_predictions(f)
+        assert e.value.key == key and e.value.line == 1
