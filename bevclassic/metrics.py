@@ -42,7 +42,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from .dataset import Dataset, Prediction, Sample, read_predictions
-from .geometry import angle_diff
+from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid
 
 __all__ = ["RECALL_M", "SCALE", "HEADING_DEG", "SPLITS", "P_THRESHOLDS", "ECE_BINS", "SampleScore",
@@ -76,6 +76,16 @@ class SampleScore:
     p_2m: float | None = None  # the prediction's p_2m (None when it wrote none)
     #: error of the written pose even when declined (inf without a pose): what p_2m is about
     pose_error_m: float = math.inf
+    truth: Pose2D | None = None
+    #: the prediction's hypotheses (other poses it could not rule out), best first
+    hypotheses: tuple = ()
+
+    @property
+    def hypothesis_within_2m(self) -> bool:
+        """Some hypothesis lies within 2 m of the truth (the answer may still be wrong)."""
+        t = self.truth
+        return t is not None and any(math.hypot(h.pose.x - t.x, h.pose.y - t.y) <= 2.0
+                                     for h in self.hypotheses)
 
     @property
     def within_2m(self) -> bool:
@@ -118,7 +128,8 @@ def score_sample(sample: Sample, grid: SearchGrid, pred: Prediction | None) -> S
     return SampleScore(sample.id, sample.night, sample.rain, true_cell,
                        tuple(cell) if cell is not None else None, ok, err, yaw, offset,
                        float(pred.time_s) if pred is not None else 0.0,
-                       pred.p_2m if pred is not None else None, pose_err)
+                       pred.p_2m if pred is not None else None, pose_err, truth,
+                       tuple(pred.hypotheses) if pred is not None else ())
 
 
 def _fmt_key(d: float) -> str:
@@ -184,8 +195,10 @@ def integrity(scores: Sequence[SampleScore]) -> dict:
     """The format document's integrity metrics of one split (see the module docstring).
 
     Returns ``{"n_with_p", "ece", "brier", "at": {"0.5": {"coverage", "precision", "n"}, ...},
-    "sure_and_wrong", "reliability": [bin, ...]}``; coverage is over all scored samples,
-    precision over those at or above the threshold (None when there are none).
+    "sure_and_wrong", "reliability": [bin, ...], "with_hypotheses", "misses_in_hypotheses"}``;
+    coverage is over all scored samples, precision over those at or above the threshold (None
+    when there are none). ``misses_in_hypotheses`` counts samples whose pose is more than 2 m
+    off but one of whose hypotheses is within 2 m of the truth.
     """
     n = len(scores)
     p, hit = _p_arrays(scores)
@@ -199,7 +212,9 @@ def integrity(scores: Sequence[SampleScore]) -> dict:
                      and not s.pose_error_m <= WRONG_M)
     return {"n_with_p": int(len(p)), "ece": _ece(p, hit),
             "brier": float(np.mean((p - hit) ** 2)) if len(p) else None,
-            "at": at, "sure_and_wrong": int(sure_wrong), "reliability": reliability_bins(p, hit)}
+            "at": at, "sure_and_wrong": int(sure_wrong), "reliability": reliability_bins(p, hit),
+            "with_hypotheses": sum(1 for s in scores if s.hypotheses),
+            "misses_in_hypotheses": sum(1 for s in scores if not s.within_2m and s.hypothesis_within_2m)}
 
 
 def coverage_precision_curve(scores: Sequence[SampleScore]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

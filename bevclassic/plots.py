@@ -8,6 +8,17 @@
   as infinite error, so a bin whose median is a failure is drawn at the top;
 * ``score_heatmaps.png``: the coarse stage's best score per grid cell for a few
   samples, with the true cell (green) and the predicted top-1 cell (red).
+
+Where predictions carry ``p_2m`` (the integrity metrics):
+
+* ``reliability.png``: the reliability diagram: fraction within 2 m against the mean
+  ``p_2m`` in 10 equal-width bins (the diagonal is perfect calibration), with the
+  count of samples per bin below;
+* ``coverage_precision.png``: precision (within 2 m) against coverage as the ``p_2m``
+  threshold sweeps, the format's thresholds 0.5 / 0.9 / 0.99 marked;
+* ``hypotheses.png``: for the most instructive samples (sure and wrong first, then
+  misses with hypotheses), the answer and its hypotheses around the truth, in metres,
+  each labelled with its ``p_2m``.
 """
 from __future__ import annotations
 
@@ -20,7 +31,8 @@ import numpy as np
 from .dataset import Prediction
 from .metrics import SampleScore
 
-__all__ = ["write_plots", "error_cdf", "error_histogram", "robustness", "score_heatmaps"]
+__all__ = ["write_plots", "error_cdf", "error_histogram", "robustness", "score_heatmaps",
+           "reliability_diagram", "coverage_precision", "hypotheses_picture"]
 
 
 def _pyplot():
@@ -138,12 +150,116 @@ def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str
     return _save(fig, path)
 
 
+def reliability_diagram(path: Path, scores: Sequence[SampleScore]) -> Path | None:
+    from .metrics import ECE_BINS, integrity, reliability_bins
+
+    has = [s for s in scores if s.p_2m is not None]
+    if not has:
+        return None
+    bins = reliability_bins(np.array([s.p_2m for s in has]), np.array([s.within_2m for s in has]))
+    ece = integrity(scores)["ece"]
+    plt = _pyplot()
+    fig, (ax, axn) = plt.subplots(2, 1, figsize=(4.6, 5.2), sharex=True,
+                                  gridspec_kw={"height_ratios": [3, 1]})
+    width = 1.0 / ECE_BINS
+    full = [b for b in bins if b["n"]]
+    ax.bar([b["lo"] for b in full], [b["hit_rate"] for b in full], width=width, align="edge",
+           color="tab:blue", alpha=0.75, ec="k", lw=0.5, label="fraction within 2 m")
+    ax.plot([b["mean_p"] for b in full], [b["hit_rate"] for b in full], "o", color="k", ms=3,
+            label="bin mean p_2m")
+    ax.plot([0, 1], [0, 1], "--", color="0.5", lw=1, label="perfect calibration")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("fraction within 2 m")
+    ax.set_title(f"reliability of p_2m (n={len(has)}, ECE={ece:.3f})")
+    ax.legend(fontsize=7, loc="upper left")
+    axn.bar([b["lo"] for b in bins], [b["n"] for b in bins], width=width, align="edge", color="0.6",
+            ec="k", lw=0.5)
+    axn.set_yscale("symlog")
+    axn.set_xlabel("p_2m")
+    axn.set_ylabel("samples")
+    return _save(fig, path)
+
+
+def coverage_precision(path: Path, scores: Sequence[SampleScore]) -> Path | None:
+    from .metrics import P_THRESHOLDS, coverage_precision_curve
+
+    if not any(s.p_2m is not None for s in scores):
+        return None
+    ts, cov, prec = coverage_precision_curve(scores)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.8, 3.6))
+    ok = np.isfinite(prec)
+    ax.step(cov[ok], prec[ok], where="post", color="tab:blue")
+    for t, mk in zip(P_THRESHOLDS, ("o", "s", "^")):
+        sel = ts >= t
+        if sel.any() and np.isfinite(prec[sel][0]):
+            i = int(np.argmax(sel))
+            ax.plot(cov[i], prec[i], mk, color="tab:red", ms=6, label=f"p_2m >= {t:g}: "
+                    f"coverage {100 * cov[i]:.0f}%, precision {100 * prec[i]:.1f}%")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(max(0.0, float(np.nanmin(prec)) - 0.05) if ok.any() else 0, 1.01)
+    ax.set_xlabel("coverage (fraction of all samples with p_2m >= t)")
+    ax.set_ylabel("precision (within 2 m)")
+    ax.set_title("precision vs coverage (p_2m threshold sweep)", fontsize=10)
+    ax.legend(fontsize=7, loc="lower left")
+    return _save(fig, path)
+
+
+def _instructive(scores: Sequence[SampleScore], count: int) -> list[SampleScore]:
+    """Sure-and-wrong samples first, then misses the hypotheses caught, then other ambiguous ones."""
+    from .metrics import SURE_P
+
+    cand = [s for s in scores if s.truth is not None and s.p_2m is not None and math.isfinite(s.pose_error_m)]
+    sure_wrong = [s for s in cand if s.p_2m >= SURE_P and not s.within_2m]
+    caught = [s for s in cand if not s.within_2m and s.hypothesis_within_2m and s not in sure_wrong]
+    other = [s for s in cand if s.hypotheses and s not in sure_wrong and s not in caught]
+    return (sure_wrong + caught + other)[:count]
+
+
+def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,
+                       count: int = 4) -> Path | None:
+    chosen = _instructive(scores, count)
+    if not chosen:
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(chosen), figsize=(3.4 * len(chosen), 3.6), squeeze=False)
+    for ax, s in zip(axes[0], chosen):
+        t = s.truth
+        pred = preds[s.id]
+        poses = [(pred.pose, pred.p_2m, "tab:red", "answer")] + [
+            (h.pose, h.p_2m, "tab:orange", f"#{i + 1}") for i, h in enumerate(s.hypotheses)]
+        span = 10.0
+        for pose, p, color, name in poses:
+            dx, dy = pose.x - t.x, pose.y - t.y
+            span = max(span, abs(dx) * 1.15, abs(dy) * 1.15)
+            ax.arrow(dx, dy, 0.12 * span * math.cos(pose.yaw), 0.12 * span * math.sin(pose.yaw),
+                     width=0.012 * span, color=color, length_includes_head=True)
+            ax.annotate(f"{name} p={p:.2f}", (dx, dy), fontsize=7, color=color,
+                        xytext=(3, 3), textcoords="offset points")
+        ax.arrow(0, 0, 0.12 * span * math.cos(t.yaw), 0.12 * span * math.sin(t.yaw), width=0.012 * span,
+                 color="tab:green", length_includes_head=True)
+        ax.add_patch(plt.Circle((0, 0), 2.0, fill=False, ec="tab:green", lw=1, ls=":"))
+        ax.set_xlim(-span, span)
+        ax.set_ylim(-span, span)
+        ax.set_aspect("equal")
+        ax.set_xlabel("east of truth (m)", fontsize=7)
+        ax.set_ylabel("north of truth (m)", fontsize=7)
+        ax.tick_params(labelsize=7)
+        ax.set_title(f"{s.id}\nerror {s.pose_error_m:.1f} m, p_2m {s.p_2m:.2f}", fontsize=8)
+    fig.suptitle("answer (red) and hypotheses (orange) around the truth (green, 2 m circle)", fontsize=9)
+    return _save(fig, path)
+
+
 def write_plots(out: str | Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction]) -> list[Path]:
     """Write every plot into ``out``; returns the written paths."""
     out = Path(out)
     paths = [error_cdf(out / "error_cdf.png", scores), error_histogram(out / "error_hist.png", scores),
              robustness(out / "robustness.png", scores)]
-    hm = score_heatmaps(out / "score_heatmaps.png", scores, preds)
-    if hm is not None:
-        paths.append(hm)
+    for p in (score_heatmaps(out / "score_heatmaps.png", scores, preds),
+              reliability_diagram(out / "reliability.png", scores),
+              coverage_precision(out / "coverage_precision.png", scores),
+              hypotheses_picture(out / "hypotheses.png", scores, preds)):
+        if p is not None:
+            paths.append(p)
     return paths

@@ -26,8 +26,8 @@ def _pct(v) -> str:
     return "-" if v is None else f"{100 * v:.1f}%"
 
 
-def _num(v, unit="") -> str:
-    return "-" if v is None else f"{v:.2f}{unit}"
+def _num(v, unit="", nd: int = 2) -> str:
+    return "-" if v is None else f"{v:.{nd}f}{unit}"
 
 
 def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str,
@@ -71,6 +71,8 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
         lines.append(f"| {name} | {s['n']} | {_pct(s['top1x1'])} | {_pct(s['top3x3'])} | {_pct(r['1'])} | "
                      f"{_pct(r['2'])} | {_pct(r['5'])} | {_pct(r['10'])} | "
                      f"{_pct(s['heading_recall_deg']['5'])} | {_num(s['median_error_m'], ' m')} |")
+    if o.get("integrity"):
+        lines += ["", *_integrity_lines(metrics)]
     t = metrics.get("timing") or {}
     if t:
         lines += ["", "## Time", "",
@@ -89,6 +91,34 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
     if pictures:
         lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in pictures]
     return "\n".join(lines) + "\n"
+
+
+def _integrity_lines(metrics: Mapping) -> list[str]:
+    """The integrity section: how far the written p_2m can be trusted, per split."""
+    from .metrics import P_THRESHOLDS
+
+    ts = [f"{t:g}" for t in P_THRESHOLDS]
+    head = ("| split | n with p_2m | ECE | Brier | "
+            + " | ".join(f"coverage / precision at p >= {t}" for t in ts) + " | sure and wrong |")
+    lines = ["## Integrity (calibrated p_2m)", "",
+             "p_2m is the localizer's probability that its pose is within 2 m of the truth. ECE: "
+             "expected calibration error over 10 bins (0 = perfectly calibrated); coverage: fraction "
+             "of all samples with p_2m >= t; precision: fraction of those within 2 m; sure and "
+             "wrong: p_2m >= 0.9 and more than 10 m off. Plots: `reliability.png`, "
+             "`coverage_precision.png`, `hypotheses.png`.", "", head,
+             "|" + "---|" * (head.count("|") - 1)]
+    for name in ("day", "night", "rain", "overall"):
+        it = metrics["splits"][name].get("integrity")
+        if not it:
+            continue
+        cells = [f"{_pct(it['at'][t]['coverage'])} / {_pct(it['at'][t]['precision'])}" for t in ts]
+        lines.append(f"| {name} | {it['n_with_p']} | {_num(it['ece'], nd=3)} | {_num(it['brier'], nd=3)} | "
+                     + " | ".join(cells) + f" | {it['sure_and_wrong']} |")
+    o = metrics["splits"]["overall"]["integrity"]
+    lines += ["", f"Hypotheses: {o['with_hypotheses']} samples carry runners-up; for "
+              f"{o['misses_in_hypotheses']} samples whose pose is more than 2 m off, one of the "
+              "hypotheses is within 2 m of the truth."]
+    return lines
 
 
 def write_report(path: str | Path, metrics: Mapping, *, config: Mapping, label: str, dataset: str,
@@ -124,6 +154,9 @@ def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overa
     head = ("| run | preset | frames | n | top-1x1 | top-3x3 | R@1 m | R@2 m | R@5 m | R@10 m | "
             "scaled R@1 (6.7 m) | scaled R@2 (13.3 m) | heading@1 | heading@3 | heading@5 | median err | "
             "CPU ms/query |")
+    with_p = any(m["splits"][split].get("integrity") for _, m, _ in runs)
+    if with_p:
+        head += " ECE | cov@0.9 | prec@0.9 | sure & wrong |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for name, m, rec in runs:
         s = m["splits"][split]
@@ -135,4 +168,9 @@ def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overa
             f"{_pct(s['top3x3'])} | {_pct(r['1'])} | {_pct(r['2'])} | {_pct(r['5'])} | {_pct(r['10'])} | "
             f"{_pct(sr['1'])} | {_pct(sr['2'])} | {_pct(h['1'])} | {_pct(h['3'])} | {_pct(h['5'])} | "
             f"{_num(s['median_error_m'], ' m')} | {'-' if cpu is None else f'{cpu:.0f}'} |")
+        if with_p:
+            it = s.get("integrity")
+            lines[-1] += (" - | - | - | - |" if not it else
+                          f" {_num(it['ece'], nd=3)} | {_pct(it['at']['0.9']['coverage'])} | "
+                          f"{_pct(it['at']['0.9']['precision'])} | {it['sure_and_wrong']} |")
     return "\n".join(lines) + "\n"

@@ -198,3 +198,49 @@ def test_prediction_p_2m_and_hypotheses_round_trip_and_bad_values(tmp_path):
         with pytest.raises(InputError) as e:
             read_predictions(f)
         assert e.value.key == key and e.value.line == 1
+
+
+def test_run_report_and_plots_show_integrity_and_hypotheses(tmp_path):
+    """A run whose predictions carry p_2m and hypotheses gets the integrity section, the three
+    integrity plots and the eval-compare columns; the same run without p_2m gets none of them."""
+    from bevclassic.dataset import Dataset, Hypothesis, Prediction
+    from bevclassic.evaluate import finish_run
+    from bevclassic.geometry import Pose2D
+    from bevclassic.report import compare_table, load_run
+
+    make_planted_dataset(tmp_path / "ds", n=8)
+    ds = Dataset(tmp_path / "ds")
+    preds_p, preds_plain = {}, {}
+    for i, s in enumerate(ds.samples):
+        t = s.pose
+        off = 0.5 if i % 2 == 0 else 60.0  # half within 2 m, half 60 m off
+        pose = Pose2D(t.x + off, t.y, t.yaw)
+        hyps = (Hypothesis(Pose2D(t.x, t.y + 0.5, t.yaw), 0.3),) if off > 2 else ()
+        cell = ds.grid(s).cell_of(t.xy)
+        preds_p[s.id] = Prediction(s.id, cell, pose, p_2m=0.95 if i < 4 else 0.1, hypotheses=hyps)
+        preds_plain[s.id] = Prediction(s.id, cell, pose)
+    cfg = dict(TEST_CONFIG, segmenter={"name": "query"}, retriever={"name": "pyramid"},
+               aligner={"name": "correlation"}, frames=1, top_k=1)
+    runs = []
+    for name, preds in (("with_p", preds_p), ("plain", preds_plain)):
+        out = tmp_path / name
+        out.mkdir()
+        (out / "config.json").write_text(json.dumps({"preset": name, "localizer": cfg}))
+        files = {p.name for p in finish_run(out, ds, preds, ids=[s.id for s in ds.samples], label=name,
+                                             config=cfg)}
+        report = (out / "report.md").read_text()
+        metrics, rec = load_run(out)
+        runs.append((name, metrics, rec))
+        it = metrics["splits"]["overall"].get("integrity")
+        if name == "with_p":
+            # samples 0-3 at p 0.95: 0 and 2 within 2 m, 1 and 3 60 m off -> 2 sure and wrong
+            assert it["at"]["0.9"] == {"n": 4, "coverage": 0.5, "precision": 0.5}
+            assert it["sure_and_wrong"] == 2 and it["with_hypotheses"] == 4
+            assert it["misses_in_hypotheses"] == 4
+            assert "## Integrity (calibrated p_2m)" in report
+            assert {"reliability.png", "coverage_precision.png", "hypotheses.png"} <= files
+        else:
+            assert it is None and "Integrity" not in report
+            assert not {"reliability.png", "coverage_precision.png", "hypotheses.png"} & files
+    table = compare_table(runs)
+    assert "ECE" in table and table.splitlines()[-1].endswith("- | - | - | - |")
