@@ -224,11 +224,17 @@ class Localizer:
 
     Parameters
     ----------
-    config : LocalizerConfig or mapping
-        Unknown keys (at any level, stage options included) raise ConfigError.
+    config : LocalizerConfig or mapping, optional
+        Unknown keys (at any level, stage options included) raise ConfigError. None = the
+        CLI's default preset (:data:`bevclassic.presets.DEFAULT_PRESET`); an empty mapping
+        = the plain :class:`LocalizerConfig` defaults.
     """
 
     def __init__(self, config: LocalizerConfig | Mapping | None = None):
+        if config is None:
+            from .presets import DEFAULT_PRESET, preset
+
+            config = preset(DEFAULT_PRESET)
         self.config = config if isinstance(config, LocalizerConfig) else LocalizerConfig.from_mapping(config)
         c = self.config
         self.segmenter = _create("segmenter", c.segmenter)

@@ -1,0 +1,123 @@
+"""The Python API for a user's own arrays: one call from a query and a map to a pose.
+
+``import bevclassic as bc`` gives :func:`localize` as ``bc.localize``; the other
+names of the API (``bc.Localizer``, ``bc.Dataset``, ``bc.evaluate``, ``bc.preset``)
+are the toolkit's own classes and functions, re-exported lazily by the package.
+
+Arrays follow the dataset format's conventions (``docs/dataset-format.md``): a map is
+north-up (row 0 = the north edge ``y_max``, column 0 = the west edge ``x_min``); a
+query is ego-centred and forward-up (ego +x towards row 0, ego +y towards column 0,
+the ego origin at the raster's centre). Either may be a single-channel uint8 bitmask
+(bit ``i`` = class ``i``) or a ``(C, H, W)`` stack in the order of ``classes``.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .geometry import EgoFrame, MapFrame
+from .raster import CLASSES, BEVRaster, MapRaster, decode_bitmask
+
+__all__ = ["localize", "as_query", "as_map"]
+
+
+def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
+    arr = np.asarray(a)
+    if arr.ndim == 2:
+        if arr.dtype != np.uint8:
+            raise ValueError(f"{what}: a 2-D array must be a uint8 bitmask (bit i = class i), got {arr.dtype}")
+        return decode_bitmask(arr, len(classes))
+    if arr.ndim == 3:
+        if arr.shape[0] != len(classes):
+            raise ValueError(f"{what}: a (C, H, W) stack needs C = {len(classes)} layers (one per class of "
+                             f"{tuple(classes)}), got {arr.shape[0]}")
+        return arr
+    raise ValueError(f"{what}: expected an (H, W) uint8 bitmask or a (C, H, W) stack, got shape {arr.shape}")
+
+
+def as_query(query: BEVRaster | np.ndarray, *, resolution: float = 0.5, valid: np.ndarray | None = None,
+             classes: Sequence[str] = CLASSES) -> BEVRaster:
+    """A :class:`BEVRaster` from a user's array (returned as is when it already is one).
+
+    Parameters
+    ----------
+    query : BEVRaster, (H, W) uint8 bitmask or (C, H, W) array
+        Ego-centred, forward-up; values in [0, 1] for a float stack.
+    resolution : float
+        Metres per pixel of ``query``.
+    valid : (H, W) bool array, optional
+        Where the sensors observed the ground (default: everywhere).
+    """
+    if isinstance(query, BEVRaster):
+        return query
+    layers = _layers(query, classes, "query").astype(np.float32)
+    return BEVRaster(layers, tuple(classes), EgoFrame(layers.shape[1:], float(resolution)), valid)
+
+
+def as_map(map_raster: MapRaster | np.ndarray, *, resolution: float | None = None,
+           bounds: Sequence[float] | None = None, classes: Sequence[str] = CLASSES) -> MapRaster:
+    """A :class:`MapRaster` from a user's array and its georeference (world metres).
+
+    Parameters
+    ----------
+    map_raster : MapRaster, (H, W) uint8 bitmask or (C, H, W) array
+        North-up.
+    resolution : float
+        Metres per pixel (required for an array).
+    bounds : (x_min, y_min, x_max, y_max)
+        World bounds (required for an array); ``(y_max - y_min) / resolution`` must equal H
+        and ``(x_max - x_min) / resolution`` W.
+    """
+    if isinstance(map_raster, MapRaster):
+        return map_raster
+    if resolution is None or bounds is None:
+        raise ValueError("a map given as an array needs its resolution (m/px) and bounds "
+                         "(x_min, y_min, x_max, y_max)")
+    layers = _layers(map_raster, classes, "map").astype(bool)
+    return MapRaster(layers, tuple(classes), MapFrame(tuple(float(v) for v in bounds), float(resolution)))
+
+
+def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, *,
+             resolution: float | None = None, bounds: Sequence[float] | None = None,
+             query_resolution: float = 0.5, query_valid: np.ndarray | None = None,
+             classes: Sequence[str] = CLASSES, window: Sequence[float] | None = None,
+             grid_cells: int = 10, preset: str = "fast", overrides: Mapping | None = None,
+             localizer=None):
+    """Localize one BEV query on a map: the whole pipeline in one call.
+
+    Parameters
+    ----------
+    query : BEVRaster or array
+        See :func:`as_query`; ``query_resolution`` and ``query_valid`` apply to an array.
+    map_raster : MapRaster or array
+        See :func:`as_map`; ``resolution`` and ``bounds`` apply to an array.
+    window : (x_min, y_min, x_max, y_max), optional
+        The search region in world metres (default: the whole map), cut into
+        ``grid_cells x grid_cells`` cells for the coarse stage.
+    preset, overrides :
+        The localizer configuration (:func:`bevclassic.presets.resolve`), used when no
+        ``localizer`` is given.
+    localizer : Localizer, optional
+        Reuse one across calls (its stages are built once).
+
+    Returns
+    -------
+    LocalizationResult
+        ``.ok``, ``.pose`` (:class:`~bevclassic.geometry.Pose2D`, world frame), ``.p_2m``,
+        ``.hypotheses``, ``.reason`` when not ok.
+    """
+    from .grid import SearchGrid
+    from .localizer import Localizer
+    from .presets import resolve
+    from .stages import SensorInput
+
+    q = as_query(query, resolution=query_resolution, valid=query_valid, classes=classes)
+    m = as_map(map_raster, resolution=resolution, bounds=bounds, classes=classes)
+    if localizer is None:
+        localizer = Localizer(resolve(preset, overrides)[1])
+    grid = SearchGrid(tuple(float(v) for v in (window if window is not None else m.bounds)), grid_cells)
+    if not m.frame.contains(grid.window):
+        raise ValueError(f"window {grid.window} is not inside the map bounds {m.bounds}")
+    win = m.crop(grid.window)
+    return localizer.localize(SensorInput(sensors={}, context={}, query=q), win, grid)
