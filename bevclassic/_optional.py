@@ -11,9 +11,10 @@ _EXTRAS = {
     "open3d": ("lidar", "open3d"),
     "pyarrow": ("av2", "pyarrow"),
     "torch": ("learned", "torch"),
-    "matplotlib": ("plots", "matplotlib"),
-    "shapely": ("maps", "shapely"),
     "kornia": ("learned", "kornia"),
+    "osmium": ("osm", "osmium"),
+    "dask": ("dist", "dask[distributed]"),
+    "distributed": ("dist", "dask[distributed]"),
 }
 
 
