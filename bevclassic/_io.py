@@ -1,11 +1,20 @@
-"""Reading JSON files with errors that name the file and the line: written once."""
+"""File handling written once: JSON reading with located errors, atomic rewrites,
+output-path checks for the commands, and the lock that keeps one writer per folder."""
 from __future__ import annotations
 
 import json
+import os
+import socket
+import sys
+import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
+from .errors import BevError, InputError
+
+__all__ = ["load_json", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
+           "FolderLock", "FolderLockedError", "LOCK_FILE"]
 
 
 def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError) -> Any:
@@ -22,3 +31,195 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
                     file=path, line=e.lineno) from None
     except UnicodeDecodeError as e:
         raise error(f"not a UTF-8 text file ({e.reason})", file=path) from None
+
+
+# --- atomic rewrite -----------------------------------------------------------------------
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # not every platform opens folders; the replace itself is still atomic
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Replace ``path`` with ``data`` so that a reader (or a crash) sees the old file or the
+    new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+# --- output paths ---------------------------------------------------------------------------
+def _probe_writable(folder: Path, *, option: str, target: Path) -> None:
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".bevclassic-probe-")
+    except OSError as e:
+        why = e.strerror or type(e).__name__
+        raise InputError(f"{option} cannot be written: {why} in {folder}", file=target) from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
+    """Check, before any work, that ``path`` can be a writable output folder: an existing
+    folder we can create files in, or a path whose nearest existing parent is one.
+    Raises :class:`InputError` naming the path (nothing is created)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{option} must be a folder, but this is a file", file=path)
+    base = _nearest_existing(path)
+    if not base.is_dir():
+        raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
+    _probe_writable(base, option=option, target=path)
+    return path
+
+
+def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
+    """Check, before any work, that ``path`` can be written as a file: not a folder, and its
+    folder (or the nearest existing parent of it) writable. Raises :class:`InputError`."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{option} must be a file path, but this is a folder", file=path)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise InputError(f"{option} cannot be written: permission denied", file=path)
+    base = _nearest_existing(path.parent)
+    if not base.is_dir():
+        raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
+    _probe_writable(base, option=option, target=path)
+    return path
+
+
+# --- one writer per folder --------------------------------------------------------------------
+LOCK_FILE = "run.lock"
+
+
+class FolderLockedError(BevError):
+    """Another live process holds the folder's lock; ``holder`` is what it wrote there."""
+
+    def __init__(self, message: str, holder: dict):
+        super().__init__(message)
+        self.holder = holder
+
+
+def _describe(holder: dict) -> str:
+    if not holder:
+        return "a process that did not record itself"
+    started = holder.get("started")
+    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(started)) if isinstance(started, (int, float)) else "?"
+    return (f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}, started {when}: "
+            f"{holder.get('command', '?')}")
+
+
+def _command_line() -> str:
+    try:  # the full command (sys.argv of `python -c` is just "-c")
+        with open("/proc/self/cmdline", "rb") as f:
+            parts = [a.decode("utf-8", "replace") for a in f.read().split(b"\0") if a]
+        if parts:
+            return " ".join(parts)[:2000]
+    except OSError:
+        pass
+    return " ".join([sys.executable] + sys.argv)[:2000]
+
+
+class FolderLock:
+    """An exclusive ``fcntl.flock`` on ``FOLDER/run.lock``, held while the object is open.
+
+    The lock file records the holder (pid, host, start time, command). The kernel drops a
+    flock when its process dies, however it dies, so a lock file whose lock can be taken
+    belongs to a process that is gone: it is taken over and :attr:`took_over` says whose
+    it was. The file is emptied, not deleted, on release (deleting would let two late
+    arrivals lock two different files).
+
+    Use as a context manager or call :meth:`release`. Raises :class:`FolderLockedError`
+    at once (no waiting) when a live process holds it.
+    """
+
+    def __init__(self, folder: str | Path, *, name: str = LOCK_FILE):
+        import fcntl
+
+        self.path = Path(folder) / name
+        self.took_over: dict | None = None
+        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = self._read()
+            os.close(self._fd)
+            self._fd = None
+            raise FolderLockedError(f"{self.path.parent} is in use by another run ({_describe(holder)}); "
+                                    f"wait for it to finish or use another folder", holder) from None
+        except BaseException:
+            os.close(self._fd)
+            self._fd = None
+            raise
+        old = self._read()
+        if old:
+            self.took_over = old
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "started": round(time.time(), 3),
+              "command": _command_line()}
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, (json.dumps(me) + "\n").encode("utf-8"), 0)
+        os.fsync(self._fd)
+
+    def _read(self) -> dict:
+        try:
+            raw = os.pread(self._fd, 65536, 0)
+            d = json.loads(raw.decode("utf-8")) if raw.strip() else {}
+            return d if isinstance(d, dict) else {}
+        except (OSError, ValueError):
+            return {}
+
+    @property
+    def took_over_text(self) -> str | None:
+        """One line about the stale lock taken over, or None."""
+        if self.took_over is None:
+            return None
+        return f"took over the stale lock of {_describe(self.took_over)} (that process is gone)"
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        import fcntl
+
+        try:
+            os.ftruncate(self._fd, 0)
+        except OSError:
+            pass
+        fcntl.flock(self._fd, fcntl.LOCK_UN)
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> "FolderLock":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()

@@ -11,32 +11,45 @@
 Resumable: samples already in predictions.jsonl are skipped (a torn last line is
 repaired first), so a killed run restarted with the same command loses no finished
 sample and duplicates none. A sample that fails or raises is written with
-``ok: false`` and its ``reason``; nothing is dropped.
+``ok: false`` and its ``reason``; nothing is dropped. A sample whose earlier run ended
+in an *error* (reason ``error: ...``, e.g. a missing file since restored) is run again:
+its line is removed first by an atomic rewrite of predictions.jsonl, so the file never
+holds two lines for one id and a kill at any moment keeps every finished line. A
+*declined* sample (retrieval or alignment said no) is an outcome and is kept.
 
-Parallel: ``workers > 1`` starts one process pool (``spawn``: a script calling
+One writer per run folder: the run holds ``run.lock`` (:class:`bevclassic._io.FolderLock`)
+from start to end; a second run into the same folder stops at once, naming the first.
+A non-empty folder that is not a run folder is refused rather than overwritten.
+
+Parallel: ``scheduler="tcp://host:port"`` runs the samples as tasks on a Dask cluster
+(:mod:`bevclassic.dist`); this process stays the only writer. ``workers > 1`` starts one process pool (``spawn``: a script calling
 :func:`evaluate` must guard its entry point with ``if __name__ == "__main__":``); each worker opens the dataset
 itself and builds its own localizer. Samples are ordered by (map, window) and
 handed out in contiguous chunks, so a worker holds one map window (and the
 retriever's index of it) at a time and reuses the index for consecutive samples
-that share the window.
+that share the window. Workers exit when this process dies, however it dies
+(parent-death signal on Linux, a watchdog of the parent pid elsewhere).
 """
 from __future__ import annotations
 
 import json
 import math
 import os
+import sys
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .dataset import Dataset, Prediction, PredictionWriter, Sample, read_predictions
-from .errors import ConfigError
+from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text
+from .dataset import Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
+from .errors import ConfigError, DatasetError, InputError
 
-__all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window"]
+__all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",
+           "check_run_folder", "versions"]
 
 CONFIG_FILE = "config.json"
 PREDICTIONS_FILE = "predictions.jsonl"
@@ -54,6 +67,9 @@ class EvalRun:
     skipped: int      # samples found already done in predictions.jsonl
     wall_s: float     # wall time of this call's localization loop
     files: tuple[Path, ...]
+    retried: int = 0  # of ``new``: samples whose earlier line was an error, run again
+    segmenters: dict = field(default_factory=dict)  # segmenter -> samples of the run it serves
+    notes: tuple[str, ...] = ()  # things the caller may want to tell the user
 
 
 def _round(v: float, nd: int = 5):
@@ -111,7 +127,8 @@ def order_by_window(dataset: Dataset, samples: Sequence[Sample]) -> list[Sample]
 _STATE: dict = {}
 
 
-def _init_state(dataset_dir: str, config: dict) -> None:
+def _open_state(dataset_dir: str, config: dict) -> dict:
+    """The dataset and localizer one process (or one Dask worker thread) localizes with."""
     from .localizer import Localizer
 
     try:
@@ -120,51 +137,191 @@ def _init_state(dataset_dir: str, config: dict) -> None:
         cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would fight them
     except Exception:  # noqa: BLE001 - threading tweak only
         pass
+    return {"dataset": Dataset(dataset_dir), "localizer": Localizer(config)}
+
+
+def _init_state(dataset_dir: str, config: dict) -> None:
     _STATE.clear()
-    _STATE["dataset"] = Dataset(dataset_dir)
-    _STATE["localizer"] = Localizer(config)
+    _STATE.update(_open_state(dataset_dir, config))
 
 
-def _localize_one(sample_id: str) -> Prediction:
-    ds: Dataset = _STATE["dataset"]
-    loc = _STATE["localizer"]
+def _init_worker(dataset_dir: str, config: dict, parent_pid: int) -> None:
+    """Pool initializer: tie the worker's life to the parent's, then open the state."""
+    _die_with_parent(parent_pid)
+    _init_state(dataset_dir, config)
+
+
+def _die_with_parent(parent_pid: int, poll_s: float = 0.5) -> None:
+    """Make this process exit when ``parent_pid`` goes, even by SIGKILL (which gives the
+    parent no chance to stop its pool): the kernel's parent-death signal on Linux, and a
+    daemon thread watching the parent pid everywhere (also covers a parent that died
+    before the prctl call)."""
+    import signal
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except (OSError, AttributeError):  # no libc symbol: the watchdog still works
+            pass
+
+    def watch():
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            time.sleep(poll_s)
+
+    threading.Thread(target=watch, name="bevclassic-parent-watchdog", daemon=True).start()
+
+
+def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
+    state = _STATE if state is None else state
+    ds: Dataset = state["dataset"]
+    loc = state["localizer"]
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         sample = ds[sample_id]
         result = loc.localize_sample(ds, sample)
-        return to_prediction(sample_id, result, time_s=time.perf_counter() - t0,
+        pred = to_prediction(sample_id, result, time_s=time.perf_counter() - t0,
                              cpu_s=time.process_time() - c0)
+        chosen = getattr(loc.segmenter, "chosen", None)
+        if callable(chosen):  # a segmenter that picks one per sample (``auto``) says which
+            pred.extra["segmenter"] = chosen(sample)
+        return pred
     except Exception as exc:  # noqa: BLE001 - one bad sample must become ok:false, not end the run
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
-        return _failed_prediction(sample_id, f"error: {type(exc).__name__}: {exc}{where}",
+        return _failed_prediction(sample_id, f"{ERROR_PREFIX}{type(exc).__name__}: {exc}{where}",
                                   time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
 
 
-def _check_config(out: Path, record: dict) -> None:
+#: reason prefix of a sample that raised (retried on resume), as opposed to a declined one
+ERROR_PREFIX = "error: "
+
+
+def is_error(pred: Prediction) -> bool:
+    """True for a line written because localizing raised (worth re-trying), not a decline."""
+    return not pred.ok and str(pred.extra.get("reason", "")).startswith(ERROR_PREFIX.strip())
+
+
+# --- run folder -------------------------------------------------------------------------
+def versions() -> dict[str, str]:
+    """Versions of the libraries a run's numbers depend on (optional ones when installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from . import __version__
+
+    out = {"bevclassic": __version__}
+    for name in ("numpy", "scipy"):
+        out[name] = version(name)
+    try:
+        import cv2
+
+        out["opencv"] = cv2.__version__
+    except ImportError:
+        pass
+    for name in ("open3d", "torch", "pyproj", "osmium", "dask", "distributed"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+def _is_run_folder(out: Path) -> bool:
+    try:
+        cfg = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
+        if isinstance(cfg, dict) and "localizer" in cfg and "dataset" in cfg:
+            return True
+    except (OSError, ValueError):
+        pass
+    return (out / PREDICTIONS_FILE).is_file()
+
+
+def check_run_folder(out: str | Path) -> None:
+    """Refuse an existing, non-empty folder that is not a bevclassic run folder (its files
+    would be overwritten: someone's report.md, metrics.json ...)."""
+    out = Path(out)
+    if not out.is_dir():
+        return
+    entries = sorted(p.name for p in out.iterdir() if p.name != LOCK_FILE)
+    if entries and not _is_run_folder(out):
+        shown = ", ".join(entries[:5]) + (" ..." if len(entries) > 5 else "")
+        raise InputError(f"folder is not empty and is not a bevclassic run folder (no {CONFIG_FILE} of a "
+                         f"run, no {PREDICTIONS_FILE}; it holds {shown}); use a new or empty folder",
+                         file=out)
+
+
+def _check_config(out: Path, record: dict) -> list[str]:
+    """Refuse a run folder holding another config; write ours. Returns notes (library
+    versions that changed since the folder's earlier part ran: reported, not refused)."""
     path = out / CONFIG_FILE
+    notes: list[str] = []
     if path.is_file():
         try:
             old = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError:
             old = None
+        if not isinstance(old, dict):
+            old = None
         if old is not None and (old.get("localizer") != record["localizer"]
                                 or old.get("dataset") != record["dataset"]):
             raise ConfigError(f"{out} holds a run with a different dataset or localizer config "
                               f"(see {path}); resuming would mix results. Use a new --out folder.")
-    path.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+        before = old.get("versions") if old is not None else None
+        if isinstance(before, dict) and before != record["versions"]:
+            changed = [f"{k} {before.get(k, '-')} -> {record['versions'].get(k, '-')}"
+                       for k in sorted(set(before) | set(record["versions"]))
+                       if before.get(k) != record["versions"].get(k)]
+            notes.append(f"library versions changed since this run folder was started: {', '.join(changed)} "
+                         f"(earlier versions kept in {CONFIG_FILE} under earlier_versions)")
+            record = dict(record, earlier_versions=list(old.get("earlier_versions") or []) + [before])
+        elif old is not None and old.get("earlier_versions"):
+            record = dict(record, earlier_versions=old["earlier_versions"])
+    atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+    return notes
+
+
+def _drop_lines(path: Path, ids: set[str]) -> None:
+    """Rewrite predictions.jsonl atomically without the lines of ``ids``; every other line is
+    kept byte for byte. A kill at any moment leaves the old file or the new one."""
+    drop = {line for line, obj in read_jsonl(path) if isinstance(obj, dict) and obj.get("id") in ids}
+    with open(path, "rb") as f:
+        kept = [text for i, text in enumerate(f, 1) if i not in drop]
+    atomic_write_bytes(path, b"".join(kept))
+
+
+def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict) -> dict[str, int]:
+    """Stop before any work when the segmenter cannot run on the samples (a dataset without
+    sensors under ``--preset fusion``); returns {segmenter used: samples}."""
+    from .segmentation.auto import plan
+
+    name = cfg["segmenter"]["name"]
+    counts, lacking, needs = plan(name, samples)
+    if lacking:
+        first = lacking[0]
+        raise DatasetError(f"segmenter '{name}' needs {needs}, which {len(lacking)} of {len(samples)} "
+                           f"sample(s) lack (first: id {first.id!r}); nothing was localized. Pick a "
+                           f"segmenter that fits the data, e.g. --set segmenter.name=auto",
+                           file=ds.root / "samples.jsonl", line=first.line, key="sensors")
+    return counts
 
 
 def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label: str = "custom",
              workers: int = 1, limit: int | None = None, plots: bool = True,
              on_result: Callable[[Prediction], None] | None = None,
-             on_start: Callable[[int, int], None] | None = None) -> EvalRun:
+             on_start: Callable[[int, int], None] | None = None,
+             on_note: Callable[[str], None] | None = None,
+             scheduler: str | None = None) -> EvalRun:
     """Localize every sample of a dataset and score the run.
 
     Parameters
     ----------
     dataset_dir : path of a format-v1 dataset.
-    out : run folder (created).
+    out : run folder (created; a non-empty folder that is not a run folder is refused).
     config : mapping for :class:`~bevclassic.localizer.LocalizerConfig` (already resolved,
         e.g. by :func:`bevclassic.presets.resolve`).
     label : preset name recorded in config.json and the report.
@@ -173,56 +330,98 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     plots : write the PNG plots (needs matplotlib).
     on_result : called with each new prediction as it is written (progress bars).
     on_start : called once with (samples to run now, samples already done).
+    on_note : called with one-line remarks worth telling the user (a stale lock taken
+        over, errors being retried, library versions changed since the folder was started).
+    scheduler : address of a Dask scheduler (``tcp://host:port``): run the samples there
+        (:mod:`bevclassic.dist`, needs the ``dist`` extra) instead of locally.
     """
     from .localizer import Localizer, LocalizerConfig
 
+    note = on_note or (lambda text: None)
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
     Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ds = Dataset(dataset_dir)
-    samples = ds.samples[:limit] if limit is not None else list(ds.samples)
     if limit is not None and limit < 0:
         raise ConfigError(f"limit must be >= 0, got {limit}")
-    from . import __version__
+    out = Path(out)
+    ds = Dataset(dataset_dir)
+    samples = ds.samples[:limit] if limit is not None else list(ds.samples)
+    segmenters = _preflight(ds, samples, cfg)
+    check_run_folder(out)
+    out.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
 
-    _check_config(out, {"preset": label, "localizer": cfg, "dataset": str(Path(dataset_dir).resolve()),
-                        "limit": limit, "bevclassic": __version__})
+    def tell(text: str) -> None:
+        notes.append(text)
+        note(text)
 
-    writer = PredictionWriter(out / PREDICTIONS_FILE)
-    t0 = time.perf_counter()
-    try:
+    with FolderLock(out) as lock:
+        if lock.took_over_text:
+            tell(lock.took_over_text)
+        from . import __version__
+
+        for text in _check_config(out, {"preset": label, "localizer": cfg,
+                                        "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
+                                        "bevclassic": __version__, "versions": versions()}):
+            tell(text)
+        pred_path = out / PREDICTIONS_FILE
         wanted = {s.id for s in samples}
-        done = {k for k in writer.done if k in wanted}
-        todo = [s for s in order_by_window(ds, samples) if s.id not in done]
-        if on_start is not None:
-            on_start(len(todo), len(done))
-        ids = [s.id for s in todo]
-        if workers <= 1 or len(ids) <= 1:
-            _init_state(str(ds.root), cfg)
-            try:
-                for sid in ids:
-                    pred = _localize_one(sid)
-                    writer.write(pred)
-                    if on_result:
-                        on_result(pred)
-            finally:
-                _STATE.clear()
-        elif ids:
-            _run_pool(str(ds.root), cfg, ids, workers, writer, on_result)
-    finally:
-        writer.close()
-    wall = time.perf_counter() - t0
+        retry: set[str] = set()
+        if pred_path.exists():
+            earlier = read_predictions(pred_path, repair_torn_tail=True)
+            retry = {k for k, p in earlier.items() if k in wanted and is_error(p)}
+            if retry:
+                tell(f"re-trying {len(retry)} sample(s) whose earlier run ended in an error")
+                _drop_lines(pred_path, retry)
 
-    preds = read_predictions(out / PREDICTIONS_FILE)
-    files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
-                       plots=plots, wall_s=wall, workers=workers, new=len(todo))
+        writer = PredictionWriter(pred_path)
+        t0 = time.perf_counter()
+        try:
+            done = {k for k in writer.done if k in wanted}
+            todo = [s for s in order_by_window(ds, samples) if s.id not in done]
+            if on_start is not None:
+                on_start(len(todo), len(done))
+            ids = [s.id for s in todo]
+            if scheduler is not None and ids:
+                from .dist import run_on_dask
+
+                run_on_dask(scheduler, str(ds.root.resolve()), cfg, ids, writer, on_result)
+            elif workers <= 1 or len(ids) <= 1:
+                _init_state(str(ds.root), cfg)
+                try:
+                    for sid in ids:
+                        pred = _localize_one(sid)
+                        writer.write(pred)
+                        if on_result:
+                            on_result(pred)
+                finally:
+                    _STATE.clear()
+            elif ids:
+                _run_pool(str(ds.root), cfg, ids, workers, writer, on_result)
+        finally:
+            writer.close()
+        wall = time.perf_counter() - t0
+
+        preds = read_predictions(pred_path)
+        files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
+                           plots=plots, wall_s=wall, workers=workers, new=len(todo))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
-    return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files))
+    return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
+                   segmenters=segmenters, notes=tuple(notes))
 
 
 def _localize_chunk(ids: list[str]) -> list[Prediction]:
     return [_localize_one(i) for i in ids]
+
+
+def _stop_workers(ex) -> None:
+    """Terminate a pool's worker processes now (interrupt, SIGTERM): waiting for their
+    running chunks would keep a killed run alive for many seconds."""
+    for proc in list((getattr(ex, "_processes", None) or {}).values()):
+        try:
+            proc.terminate()
+        except Exception:  # noqa: BLE001 - already gone
+            pass
+    ex.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: PredictionWriter,
@@ -242,8 +441,8 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
         # spawn, not fork: fork after OpenCV / BLAS threads ran can deadlock. The executor
         # (unlike multiprocessing.Pool) raises BrokenProcessPool when a worker dies instead
         # of respawning it forever.
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_state,
-                                 initargs=(root, cfg)) as ex:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                 initargs=(root, cfg, os.getpid())) as ex:
             pending = set()
             queue = iter(chunks)
             try:
@@ -269,6 +468,7 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
             except BaseException:
                 for fut in pending:
                     fut.cancel()
+                _stop_workers(ex)
                 raise
     finally:
         for k, v in saved.items():
@@ -316,7 +516,7 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             failures[key] = failures.get(key, 0) + 1
     metrics["failures"] = failures
     files = []
-    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    atomic_write_text(out / METRICS_FILE, json.dumps(metrics, indent=2) + "\n")
     files.append(out / METRICS_FILE)
     pictures: list[Path] = []
     if plots:

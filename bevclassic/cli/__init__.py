@@ -2,13 +2,18 @@
 
 Each subcommand module defines ``add_arguments(parser)`` and ``run(args) -> int``.
 The library never prints; this package does, to stdout for results and stderr
-for errors. Exit codes: 0 ok, 1 failed (bad data, failed checks), 2 usage error.
+for errors and progress. Exit codes: 0 ok, 1 failed (bad data, failed checks, a file
+that cannot be written), 2 usage error, 130 interrupted, 143 terminated (SIGTERM).
+Whatever the command: no traceback for a closed output pipe (``| head``), a SIGTERM
+stops the command like Ctrl-C does (its ``finally`` blocks run, pool workers stop).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import importlib.util
+import os
+import signal
 import sys
 
 from .. import __version__
@@ -31,6 +36,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def add_verbosity(p, *, quiet: str = "no progress bar, only the results",
+                  verbose: str = "more detail as it goes (stderr)") -> None:
+    """``--quiet`` / ``--verbose`` (exclusive), the same on every long command."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", help=quiet)
+    g.add_argument("-v", "--verbose", action="store_true", help=verbose)
+
+
 def _available() -> dict[str, tuple[str, str]]:
     return {k: v for k, v in SUBCOMMANDS.items() if importlib.util.find_spec(v[0]) is not None}
 
@@ -49,6 +62,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Terminated(BaseException):
+    """SIGTERM arrived (``timeout``, a batch scheduler): unwinds like KeyboardInterrupt."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe, point stdout at /dev/null so that the interpreter's final flush
+    does not print a second error."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
@@ -57,14 +89,34 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     module = importlib.import_module(args._module)
+    previous = None
     try:
-        return int(module.run(args) or 0)
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (an embedding application): leave signals alone
+        pass
+    try:
+        code = int(module.run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler below
+        return code
+    except BrokenPipeError:  # `bevclassic presets --json | head`: the reader has what it wanted
+        _silence_stdout()
+        return 1
     except BevError as e:
         print(f"bevclassic {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # a file the command cannot read or write, named without a traceback
+        where = f": {e.filename}" if e.filename else ""
+        print(f"bevclassic {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"bevclassic {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"bevclassic {args.command}: terminated (SIGTERM); finished work is kept", file=sys.stderr)
+        return 143
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,7 +1,10 @@
 """``bevclassic eval DATASET --out DIR``: localize every sample, score it, write the report."""
 from __future__ import annotations
 
+import json
 import sys
+
+from . import add_verbosity
 
 
 def add_arguments(p):
@@ -13,9 +16,16 @@ def add_arguments(p):
                    help="override a config value, e.g. --set frames=4 --set aligner.name=orb "
                         "--set retriever.options.levels=3 (repeatable; values parsed as JSON)")
     p.add_argument("--workers", type=int, default=1, help="processes (one pool; default 1)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the samples on an existing Dask cluster, e.g. tcp://head:8786 (needs the "
+                        "dist extra; --workers is then ignored)")
     p.add_argument("--limit", type=int, default=None, help="only the first N samples")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true",
+                   help="print the results as one JSON object on stdout (nothing else goes to stdout)")
+    add_verbosity(p, quiet="no progress bar, only the results and remarks that matter (a stale lock taken "
+                        "over, errors re-tried)",
+                  verbose="also one line per sample as it finishes (stderr)")
 
 
 def print_table(rows, file=None) -> None:
@@ -25,12 +35,23 @@ def print_table(rows, file=None) -> None:
         print(f"  {k:<{w}}  {v}", file=file)
 
 
+def segmenter_line(name: str, used: dict[str, int]) -> str:
+    """``segmenter auto: query for 40 samples, lidar for 2`` / ``segmenter fusion: 12 samples``."""
+    if list(used) == [name]:
+        return f"segmenter {name}: {used[name]} samples"
+    parts = [f"{k} for {n}" + (" samples" if i == 0 else "") for i, (k, n) in
+             enumerate(sorted(used.items(), key=lambda kv: -kv[1]))]
+    return f"segmenter {name}: {', '.join(parts) or 'no samples'}"
+
+
 def run(args) -> int:
+    from .._io import check_out_dir
     from ..config import parse_overrides
     from ..errors import ConfigError
     from ..evaluate import evaluate, run_summary
     from ..presets import resolve
 
+    check_out_dir(args.out)
     if args.workers < 1:
         print("bevclassic eval: error: --workers must be >= 1", file=sys.stderr)
         return 2
@@ -43,12 +64,19 @@ def run(args) -> int:
         print(f"bevclassic eval: error: {e}", file=sys.stderr)
         return 2
 
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr)
+
+    def remark(text: str) -> None:  # worth seeing even with --quiet
+        print(f"bevclassic eval: {text}", file=sys.stderr)
+
     bar = {}
 
     def on_start(todo, done):
         if done:
-            print(f"resuming: {done} sample(s) already in {args.out}/predictions.jsonl", file=sys.stderr)
-        if not args.quiet:
+            say(f"resuming: {done} sample(s) already in {args.out}/predictions.jsonl")
+        if not args.quiet and not args.verbose:
             from tqdm import tqdm
 
             bar["bar"] = tqdm(total=todo, unit="sample", desc="localizing", file=sys.stderr)
@@ -56,6 +84,9 @@ def run(args) -> int:
     def on_result(pred):
         if "bar" in bar:
             bar["bar"].update(1)
+        if args.verbose:
+            what = "ok" if pred.ok else f"not localized: {pred.extra.get('reason', '?')}"
+            print(f"{pred.id}: {what} ({pred.time_s:.2f} s)", file=sys.stderr)
 
     try:
         from ..localizer import Localizer
@@ -66,11 +97,25 @@ def run(args) -> int:
         return 2
     try:
         result = evaluate(args.dataset, args.out, config, label=label, workers=args.workers,
-                          limit=args.limit, plots=not args.no_plots, on_result=on_result, on_start=on_start)
+                          limit=args.limit, plots=not args.no_plots, on_result=on_result, on_start=on_start,
+                          on_note=remark, scheduler=args.scheduler)
     finally:
         if "bar" in bar:
             bar["bar"].close()
-    print(f"preset {label}: {result.new} localized now, {result.skipped} resumed; run folder {result.out}")
-    print_table(run_summary(result.metrics))
+    seg = segmenter_line(config["segmenter"]["name"], result.segmenters)
+    head = (f"preset {label}: {result.new} localized now, {result.skipped} resumed, {result.retried} "
+            f"retried; run folder {result.out}")
+    rows = run_summary(result.metrics)
+    if args.json:
+        print(json.dumps({"preset": label, "run_folder": str(result.out), "new": result.new,
+                          "resumed": result.skipped, "retried": result.retried,
+                          "segmenters": result.segmenters, "report": str(result.out / "report.md"),
+                          "results": dict(rows)}, indent=2))
+        say(head)
+        say(seg)
+        return 0
+    print(head)
+    print(seg)
+    print_table(rows)
     print(f"report: {result.out / 'report.md'}")
     return 0

@@ -4,4 +4,4 @@ One module per method; importing this package registers them all.
 """
 from .._plugins import import_stage_modules
 
-LOADED = import_stage_modules(__name__, ["query", "lidar", "camera", "fusion"])
+LOADED = import_stage_modules(__name__, ["query", "lidar", "camera", "fusion", "auto"])
