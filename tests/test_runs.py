@@ -113,3 +113,68 @@ def test_lock_is_exclusive_in_one_process_and_released(tmp_path):
         assert e.value.holder["pid"] == os.getpid()
     with FolderLock(tmp_path) as again:  # a clean release leaves nothing stale
         assert again.took_over is None
+
+
+# --- 4. output folders and files ----------------------------------------------------------------
+def test_eval_refuses_a_folder_that_is_not_a_run_folder(planted, tmp_path, capsys):
+    out = tmp_path / "someones"
+    out.mkdir()
+    (out / "report.md").write_text("my own report\n")
+    assert main(["eval", str(planted), "--out", str(out), "--quiet", *PLANTED_SET]) == 1
+    err = capsys.readouterr().err
+    assert "not a bevclassic run folder" in err and "report.md" in err
+    assert (out / "report.md").read_text() == "my own report\n" and sorted(os.listdir(out)) == ["report.md"]
+    # an empty folder and a run folder of ours are fine
+    (out / "report.md").unlink()
+    assert main(["eval", str(planted), "--out", str(out), "--quiet", "--no-plots", *PLANTED_SET]) == 0
+    assert main(["eval", str(planted), "--out", str(out), "--quiet", "--no-plots", *PLANTED_SET]) == 0
+    assert "0 localized now, 8 resumed, 0 retried" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, kind", [
+    (["eval", "{ds}", "--out", "{out}"], "dir"),
+    (["synth", "--samples", "1", "--out", "{out}"], "dir"),
+    (["bev", "{ds}", "--id", "s000", "--out", "{out}"], "dir"),
+    (["localize", "{ds}", "--id", "s000", "--out", "{out}"], "dir"),
+    (["demo", "--out", "{out}"], "dir"),
+    (["map", "render", "{ds}/nomap.geojson", "--out", "{out}"], "file"),
+    (["train-retriever", "{ds}", "--out", "{out}"], "file"),
+])
+def test_unusable_out_is_one_message_not_a_traceback(argv, kind, planted, tmp_path, capsys):
+    a_file = tmp_path / "a_file.txt"
+    a_file.write_text("x")
+    a_dir = tmp_path / "a_dir"
+    a_dir.mkdir()
+    cases = [(a_file / "sub", "is a file, not a folder")]  # a parent that is a file
+    cases.append((a_file, "must be a folder, but this is a file") if kind == "dir"
+                 else (a_dir, "must be a file path, but this is a folder"))
+    for out, message in cases:
+        args = [s.format(ds=planted, out=out) for s in argv]
+        assert main(args) == 1, args
+        err = capsys.readouterr().err
+        assert message in err and str(out) in err and "Traceback" not in err
+        assert len(err.strip().splitlines()) == 1
+    assert a_file.read_text() == "x" and not os.listdir(a_dir)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_read_only_out_is_refused(planted, tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        assert main(["eval", str(planted), "--out", str(ro / "run"), *PLANTED_SET]) == 1
+        assert "cannot be written" in capsys.readouterr().err
+    finally:
+        ro.chmod(0o755)
+
+
+def test_closed_stdout_pipe_is_no_traceback():
+    """`bevclassic presets --json | head`: the reader is gone before the writer writes."""
+    p = subprocess.Popen([sys.executable, "-m", "bevclassic", "presets", "--json"], env=_env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    p.stderr.close()
+    assert p.wait(60) == 1
+    assert "Traceback" not in err and "BrokenPipeError" not in err and "Exception ignored" not in err

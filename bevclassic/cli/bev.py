@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import add_verbosity
+
 
 def _camera_hooks():
     """The camera package's optional (arguments, panels) hooks, or (None, None)."""
@@ -50,6 +52,7 @@ def add_arguments(p):
                    help="earlier sweeps of sensors.lidar_history to accumulate (default: the segmenter's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="segmenter option, e.g. --set bev.road_tol_m=0.05 (repeatable)")
+    add_verbosity(p, quiet="print only where the files went", verbose="also the resolved segmenter options")
     hook, _ = _camera_hooks()
     if hook is not None:
         hook(p)
@@ -119,12 +122,13 @@ def _load_input(args):
 
 
 def run(args) -> int:
+    from .._io import check_out_dir
     from ..config import parse_overrides, to_mapping
     from ..raster import write_bitmask_png
     from ..registry import create
     from ..viz import colorize, save_rgb
 
-    out = Path(args.out)
+    out = check_out_dir(args.out)
     inputs, name = _load_input(args)
     options = parse_overrides(args.set)
     if args.history is not None:
@@ -166,11 +170,14 @@ def run(args) -> int:
 
     summary["files"] = files
     (out / "bev.json").write_text(json.dumps(summary, indent=2))
-    print(f"bev       {name}: {result.n_points} points, {cpu_s * 1000:.0f} ms CPU")
-    print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
-    for c, a in summary["area_m2"].items():
-        if a > 0:
-            print(f"  {c:<14} {a:8.1f} m2")
+    if not args.quiet:
+        print(f"bev       {name}: {result.n_points} points, {cpu_s * 1000:.0f} ms CPU")
+        print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
+        for c, a in summary["area_m2"].items():
+            if a > 0:
+                print(f"  {c:<14} {a:8.1f} m2")
+    if args.verbose:
+        print(f"options   {json.dumps(summary['options'])}")
     print(f"wrote     {out}/ ({', '.join(files)}, bev.json)")
     return 0
 

@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from . import add_verbosity
+
 
 def add_arguments(p):
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
@@ -21,6 +23,8 @@ def add_arguments(p):
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--preset", default=None, help="preset (default: the default preset)")
     p.add_argument("--fresh", action="store_true", help="delete OUT first (default: resume)")
+    add_verbosity(p, quiet="no progress bars, only the results",
+                  verbose="also one line per sample as it finishes (stderr)")
 
 
 def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
@@ -38,6 +42,7 @@ def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
 
 
 def run(args) -> int:
+    from .._io import check_out_dir
     from ..dataset import Dataset
     from ..debug import write_bundle
     from ..evaluate import evaluate, run_summary
@@ -48,7 +53,7 @@ def run(args) -> int:
     if args.samples < 1 or args.workers < 1:
         print("bevclassic demo: error: --samples and --workers must be >= 1", file=sys.stderr)
         return 2
-    out = Path(args.out)
+    out = check_out_dir(args.out)
     if args.fresh and out.exists():
         shutil.rmtree(out)
     data = out / "data"
@@ -67,11 +72,20 @@ def run(args) -> int:
     from tqdm import tqdm
 
     bar = {}
+
+    def on_result(pred):
+        bar["b"].update(1)
+        if args.verbose:
+            what = "ok" if pred.ok else f"not localized: {pred.extra.get('reason', '?')}"
+            print(f"{pred.id}: {what} ({pred.time_s:.2f} s)", file=sys.stderr)
+
     try:
         run_ = evaluate(data, out / "eval", config, label=label, workers=args.workers,
                         on_start=lambda todo, done: bar.setdefault(
-                            "b", tqdm(total=todo, unit="sample", desc="localizing", file=sys.stderr)),
-                        on_result=lambda pred: bar["b"].update(1))
+                            "b", tqdm(total=todo, unit="sample", desc="localizing", file=sys.stderr,
+                                      disable=args.quiet or args.verbose)),
+                        on_result=on_result, on_note=lambda text: print(f"bevclassic demo: {text}",
+                                                                        file=sys.stderr))
     finally:
         if "b" in bar:
             bar["b"].close()

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import sys
 
+from .._io import check_out_dir
+
 
 def add_arguments(p):
     p.add_argument("dataset", help="dataset folder (format v1)")
@@ -14,6 +16,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+    check_out_dir(args.out)  # before any work
     from ..config import parse_overrides
     from ..dataset import Dataset
     from ..debug import write_bundle

@@ -15,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from .._io import check_out_file
+
 
 def add_arguments(p):
     sub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
@@ -34,6 +36,8 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+    if args.map_command == "render":  # before any work: --out must be a writable file path
+        check_out_file(args.out)
     from ..raster import write_bitmask_png
     from ..vector import map_frame_for, rasterize, read_vector_map
 

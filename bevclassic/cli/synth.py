@@ -5,6 +5,8 @@ import argparse
 import sys
 import time
 
+from . import add_verbosity
+
 
 def _sensors(text: str) -> tuple[str, ...]:
     from ..synth.dataset import SENSORS
@@ -90,6 +92,7 @@ def add_arguments(p):
                    help="also simulate raw sensors: lidar, camera or lidar,camera")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     p.add_argument("--no-picture", action="store_true", help="do not write DIR/town.png")
+    add_verbosity(p, verbose="also the town's roads and the time of each step (stderr)")
 
 
 def run(args) -> int:
@@ -98,10 +101,11 @@ def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from .._io import check_out_dir
     from ..synth import make_town, write_dataset
     from ..viz import colorize, save_rgb
 
-    out = Path(args.out)
+    out = check_out_dir(args.out)
     if (out / "samples.jsonl").exists() and not args.overwrite:
         print(f"bevclassic synth: error: {out} already holds a dataset (pass --overwrite)", file=sys.stderr)
         return 2
@@ -116,7 +120,10 @@ def run(args) -> int:
         print(f"bevclassic synth: error: {e}", file=sys.stderr)
         return 2
     t_town = time.perf_counter() - t0
-    with tqdm(total=args.samples, desc="synth", unit="sample", file=sys.stderr) as bar:
+    if args.verbose:
+        print(f"town: {len(town.roads)} roads, {args.town_size:g} m, {args.style}, built in {t_town:.1f} s",
+              file=sys.stderr)
+    with tqdm(total=args.samples, desc="synth", unit="sample", file=sys.stderr, disable=args.quiet) as bar:
         summary = write_dataset(out, seed=args.seed, samples=args.samples, level=args.level,
                                 frames=args.frames, sensors=args.sensors, town_size_m=args.town_size,
                                 window_m=args.window, style=args.style, overwrite=args.overwrite,
@@ -127,6 +134,8 @@ def run(args) -> int:
         rgb[built] = (0.35 * rgb[built] + 0.65 * np.array([70, 110, 170])).astype(np.uint8)
         save_rgb(out / "town.png", rgb)
     dt = time.perf_counter() - t0
+    if args.verbose:
+        print(f"samples written in {dt - t_town:.1f} s", file=sys.stderr)
     print(f"wrote {summary.samples} samples ({summary.level}, {args.frames} frame(s), {args.style} town "
           f"{args.town_size:g} m, {len(town.roads)} roads) to {out} in {dt:.1f} s "
           f"(town {t_town:.1f} s); night {summary.night}, rain {summary.rain}"

@@ -13,6 +13,8 @@ from __future__ import annotations
 import json
 import sys
 
+from .._io import check_out_file
+
 
 def add_arguments(p):
     p.add_argument("datasets", nargs="+", metavar="DATASET", help="training dataset folder(s), format v1")
@@ -57,6 +59,7 @@ def _config(args):
 
 
 def run(args) -> int:
+    check_out_file(args.out)  # before training, not after it
     from .._optional import require
 
     torch = require("torch")
