@@ -178,3 +178,109 @@ def test_closed_stdout_pipe_is_no_traceback():
     p.stderr.close()
     assert p.wait(60) == 1
     assert "Traceback" not in err and "BrokenPipeError" not in err and "Exception ignored" not in err
+
+
+# --- 3. pool workers die with the parent -----------------------------------------------------
+def _children(pid: int) -> set[int]:
+    """Live descendants of ``pid`` (zombies count as gone)."""
+    parents: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+            if state != "Z":
+                parents[int(d)] = int(ppid)
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {c for c, p in parents.items() if p in frontier} - out
+        out |= frontier
+    return out
+
+
+def _alive(pids: set[int]) -> set[int]:
+    alive = set()
+    for p in pids:
+        try:
+            if Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+                alive.add(p)
+        except OSError:
+            pass
+    return alive
+
+
+@pytest.fixture(scope="module")
+def town14(tmp_path_factory):
+    from bevclassic.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("town14") / "ds"
+    write_dataset(root, seed=4, samples=14, level="clean", town_size_m=600.0, query_m=60.0)
+    return root
+
+
+def _workers_initialized(pid: int) -> bool:
+    """Both pool workers ran their initializer (it imports OpenCV after tying the worker to
+    its parent): cv2's library is mapped in two children."""
+    n = 0
+    for c in _children(pid):
+        try:
+            n += "cv2" in Path(f"/proc/{c}/maps").read_text()
+        except OSError:
+            pass
+    return n >= 2
+
+
+def _start_pool_eval(ds: Path, out: Path, *, first_line: bool):
+    """An `eval --workers 2` subprocess, returned once its workers are up (and, with
+    ``first_line``, a sample is written) with the pids of its workers and resource tracker."""
+    p = subprocess.Popen([sys.executable, "-m", "bevclassic", "eval", str(ds), "--out", str(out),
+                          "--workers", "2", "--quiet", "--no-plots"], env=_env(),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    pred = out / "predictions.jsonl"
+    deadline = time.monotonic() + 90
+    while not (_workers_initialized(p.pid) if not first_line
+               else pred.is_file() and pred.read_bytes().count(b"\n") >= 1):
+        assert p.poll() is None, p.stderr.read().decode()
+        assert time.monotonic() < deadline, "workers not up / no sample written in 90 s"
+        time.sleep(0.05)
+    kids = _children(p.pid)
+    assert len(kids) >= 3  # two workers and the resource tracker
+    return p, kids
+
+
+def _wait_gone(pids: set[int], seconds: float) -> set[int]:
+    deadline = time.monotonic() + seconds
+    while _alive(pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return _alive(pids)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_stops_workers_and_keeps_predictions_valid(town14, tmp_path):
+    import signal
+
+    p, kids = _start_pool_eval(town14, tmp_path / "run", first_line=True)
+    p.send_signal(signal.SIGTERM)
+    try:
+        assert p.wait(15) == 143
+    finally:
+        p.kill()
+    err = p.stderr.read().decode()
+    p.stderr.close()
+    assert "terminated (SIGTERM)" in err and "Traceback" not in err
+    assert not _wait_gone(kids, 10), "workers or resource tracker outlived the parent"
+    raw = (tmp_path / "run" / "predictions.jsonl").read_bytes()
+    assert raw.endswith(b"\n")
+    preds = read_predictions(tmp_path / "run" / "predictions.jsonl")  # every line whole
+    assert 1 <= len(preds) == raw.count(b"\n") < 14
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_exit_after_sigkill_of_the_parent(town14, tmp_path):
+    p, kids = _start_pool_eval(town14, tmp_path / "run", first_line=False)
+    p.kill()
+    p.wait(15)
+    p.stderr.close()
+    assert not _wait_gone(kids, 10), "workers outlived a SIGKILLed parent"
