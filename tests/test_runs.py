@@ -3,6 +3,7 @@ the segmenter preflight, and workers that die with their parent."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -284,3 +285,81 @@ def test_workers_exit_after_sigkill_of_the_parent(town14, tmp_path):
     p.wait(15)
     p.stderr.close()
     assert not _wait_gone(kids, 10), "workers outlived a SIGKILLed parent"
+
+
+# --- 5. preflight: the segmenter against what the samples carry ---------------------------------
+@pytest.mark.parametrize("preset", ["fusion", "lidar"])
+def test_sensor_preset_on_a_dataset_without_sensors_stops_before_work(preset, planted, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["eval", str(planted), "--out", str(out), "--preset", preset, *PLANTED_SET]) == 1
+    err = capsys.readouterr().err
+    assert f"segmenter '{preset}' needs sensors.lidar" in err and "8 of 8 sample(s) lack" in err
+    assert "samples.jsonl:1" in err and "segmenter.name=auto" in err
+    assert not out.exists()  # nothing localized, nothing written
+
+
+# --- 6. the auto segmenter ----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory):
+    """3 samples: the first two carry only a query raster, the third only a lidar sweep."""
+    from bevclassic.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("mixed") / "ds"
+    write_dataset(root, seed=5, samples=3, level="clean", town_size_m=600.0, query_m=60.0, sensors=("lidar",))
+    lines = [json.loads(t) for t in (root / "samples.jsonl").read_text().splitlines()]
+    for i, d in enumerate(lines):
+        if i < 2:
+            d.pop("sensors")
+        else:
+            d.pop("query"), d.pop("query_valid", None), d.pop("history", None)
+    (root / "samples.jsonl").write_text("".join(json.dumps(d) + "\n" for d in lines))
+    return root, [d["id"] for d in lines]
+
+
+def test_auto_picks_per_sample_and_eval_says_which(mixed, tmp_path, capsys):
+    from bevclassic.dataset import Dataset
+
+    root, ids = mixed
+    out = tmp_path / "run"
+    # the query-only preset cannot run on the lidar-only samples: refused up front
+    assert main(["eval", str(root), "--out", str(out), "--quiet"]) == 1
+    assert "1 of 3 sample(s) lack" in capsys.readouterr().err
+    assert main(["eval", str(root), "--out", str(out), "--quiet", "--no-plots",
+                 "--set", "segmenter.name=auto"]) == 0
+    printed = capsys.readouterr().out
+    assert "segmenter auto: query for 2 samples, lidar for 1" in printed
+    preds = read_predictions(out / "predictions.jsonl")
+    ds = Dataset(root)
+    assert [preds[i].extra["segmenter"] for i in ids] == ["query", "query", "lidar"]
+    for i in ids[:2]:  # query samples: the clean town's rasters localize near the truth
+        p, truth = preds[i], ds[i].pose
+        assert p.ok and math.hypot(p.pose.x - truth.x, p.pose.y - truth.y) < 2.0
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    lidar = Localizer(resolve("fast", {"segmenter": {"name": "lidar"}})[1])
+    for i in ids[2:]:  # lidar samples: exactly what the lidar segmenter gives
+        want = lidar.localize_sample(ds, ds[i])
+        assert preds[i].ok == want.ok and preds[i].cell == want.cell
+        if want.ok:
+            assert [preds[i].pose.x, preds[i].pose.y, preds[i].pose.yaw] == pytest.approx(
+                [want.pose.x, want.pose.y, want.pose.yaw], abs=1e-6)
+
+
+def test_auto_choice_order_and_failure():
+    from bevclassic.errors import InputError
+    from bevclassic.registry import create
+    from bevclassic.segmentation.auto import choose
+    from bevclassic.stages import SensorInput
+
+    lidar, cams = {"lidar": "a.bin"}, {"cameras": [{"name": "front"}]}
+    assert choose(True, dict(lidar, **cams)) == "query"
+    assert choose(False, dict(lidar, **cams)) == "fusion"
+    assert choose(False, lidar) == "lidar"
+    assert choose(False, cams) == "camera"
+    assert choose(False, {}) is None and choose(False, None) is None
+    seg = create("segmenter", "auto", {})
+    with pytest.raises(InputError, match="'auto' segmenter needs a 'query' raster, sensors.lidar"):
+        seg.segment(SensorInput(sensors={}, context={}))
+    with pytest.raises(Exception, match="unknown key"):  # sub-stage options checked at once
+        create("segmenter", "auto", {"lidar": {"bogus": 1}})
