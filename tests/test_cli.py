@@ -96,3 +96,47 @@ def test_presets_listed_and_mirrored(capsys):
     for name, cfg in PRESETS.items():
         LocalizerConfig.from_mapping(cfg)  # every preset is a valid config
         assert json.loads((mirror / f"{name}.json").read_text()) == cfg, f"eval/presets/{name}.json is stale"
+
+
+def test_eval_json_is_the_only_stdout_and_versions_are_recorded(dataset, tmp_path, capsys):
+    import numpy
+
+    out = tmp_path / "run"
+    assert main(["eval", str(dataset), "--out", str(out), "--json", "--no-plots", "--quiet", *PLANTED_SET]) == 0
+    cap = capsys.readouterr()
+    doc = json.loads(cap.out)  # nothing but the JSON on stdout
+    assert doc["new"] == 8 and doc["resumed"] == 0 and doc["retried"] == 0
+    assert doc["results"]["samples"] == "8" and doc["results"]["top-1x1"] == "50.0%"  # 4 of 8 planted right
+    assert doc["segmenters"] == {"query": 8}
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["versions"]["numpy"] == numpy.__version__
+    assert {"bevclassic", "numpy", "scipy", "opencv"} <= set(cfg["versions"])
+    # another library version does not block a resume; it is said and kept
+    cfg["versions"]["numpy"] = "0.0.1"
+    (out / "config.json").write_text(json.dumps(cfg))
+    assert main(["eval", str(dataset), "--out", str(out), "--no-plots", "--quiet", *PLANTED_SET]) == 0
+    cap = capsys.readouterr()
+    assert "0 localized now, 8 resumed, 0 retried" in cap.out
+    assert f"numpy 0.0.1 -> {numpy.__version__}" in cap.err
+    again = json.loads((out / "config.json").read_text())
+    assert again["earlier_versions"][0]["numpy"] == "0.0.1"
+
+
+def test_verbose_lists_samples_and_excludes_quiet(dataset, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["eval", str(dataset), "--out", str(tmp_path / "x"), "--quiet", "--verbose"])
+    assert e.value.code == 2
+    capsys.readouterr()
+    assert main(["eval", str(dataset), "--out", str(tmp_path / "v"), "--verbose", "--no-plots", *PLANTED_SET]) == 0
+    err = capsys.readouterr().err
+    assert sum(line.startswith("s0") for line in err.splitlines()) == 8
+    assert "s000: ok" in err or "s000: not localized" in err
+
+
+def test_synth_quiet_and_verbose(tmp_path, capsys):
+    base = ["synth", "--samples", "1", "--town-size", "600", "--no-picture"]
+    assert main(base + ["--out", str(tmp_path / "q"), "--quiet"]) == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and "wrote 1 samples" in cap.out
+    assert main(base + ["--out", str(tmp_path / "v"), "--verbose"]) == 0
+    assert "town:" in capsys.readouterr().err
