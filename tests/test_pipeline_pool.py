@@ -8,11 +8,15 @@ import pytest
 from bevclassic import registry
 
 
-def _default_stages_present() -> bool:
-    return "pyramid" in registry.available("retriever") and "correlation" in registry.available("aligner")
+def test_default_stages_are_registered():
+    """A stage module that disappears (a split gone wrong) fails here instead of skipping the
+    pool test: the default preset's stages are part of the product."""
+    from bevclassic.presets import PRESETS
+
+    for kind in ("segmenter", "retriever", "aligner"):
+        assert PRESETS["fast"][kind]["name"] in registry.available(kind), kind
 
 
-@pytest.mark.skipif(not _default_stages_present(), reason="default retriever/aligner not in this tree")
 def test_pool_matches_one_process_and_resumes(tmp_path):
     from bevclassic.evaluate import evaluate
     from bevclassic.presets import resolve
