@@ -409,6 +409,14 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
                    segmenters=segmenters, notes=tuple(notes))
 
 
+def chunk_ids(ids: list[str], workers: int) -> list[list[str]]:
+    """Contiguous chunks of window-ordered ids: each worker stays on one window (and its
+    index); small, so that a killed run loses little in-flight work and workers stay
+    balanced."""
+    size = max(1, min(8, len(ids) // (4 * max(1, workers)) or 1))
+    return [ids[i:i + size] for i in range(0, len(ids), size)]
+
+
 def _localize_chunk(ids: list[str]) -> list[Prediction]:
     return [_localize_one(i) for i in ids]
 
@@ -430,10 +438,7 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    # contiguous chunks keep each worker on one window (and its index); small, so that a
-    # killed run loses little in-flight work and 2 workers stay balanced
-    size = max(1, min(8, len(ids) // (4 * workers) or 1))
-    chunks = [ids[i:i + size] for i in range(0, len(ids), size)]
+    chunks = chunk_ids(ids, workers)
     saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     for k in saved:  # one process per core: BLAS / OpenMP threads in each would fight the others
         os.environ[k] = "1"

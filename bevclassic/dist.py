@@ -1,0 +1,127 @@
+"""Evaluation on a Dask cluster: ``bevclassic eval DATASET --out DIR --scheduler tcp://HOST:PORT``.
+
+The samples run as tasks on an existing cluster (``dask scheduler`` + ``dask worker``,
+dask-jobqueue on SLURM, Kubernetes); this process (the client) is the only writer of
+predictions.jsonl, so resume, torn-line repair and "no sample lost" work as in a local
+run (:func:`bevclassic.evaluate.evaluate` does all of that; this module only replaces
+its local loop).
+
+* A task is a short run of consecutive samples (the local pool's chunks: ordered by map
+  and window, at most 8), so a worker keeps one window's index for the samples that
+  share it. Each worker thread opens the dataset and builds the localizer once per
+  (dataset, config) and keeps them between tasks (:func:`_state`): a map and its index
+  are loaded once per worker, not per task.
+* A worker that dies mid-run loses nothing that was written: the scheduler re-runs its
+  tasks on the others (Dask's own rescheduling; ``retries`` also re-runs a task that
+  raised outside the per-sample error handling).
+* Every worker must see the dataset at the same absolute path (a shared file system);
+  this is checked on every worker before any task is sent.
+
+Needs the ``dist`` extra (``pip install 'bevclassic[dist]'``, i.e. ``dask[distributed]``);
+imported only when ``--scheduler`` is given.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import uuid
+from typing import Callable, Sequence
+
+from .errors import BevError, MissingExtraError
+
+__all__ = ["run_on_dask", "localize_chunk_task"]
+
+#: (thread, dataset folder, config JSON) -> {"dataset", "localizer"} on a worker
+_CACHE: dict[tuple, dict] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError as exc:
+        raise MissingExtraError(f"--scheduler needs Dask's distributed scheduler, which could not be "
+                                f"imported ({exc}); install it with: pip install 'bevclassic[dist]'") from exc
+    return distributed
+
+
+def _state(root: str, cfg_json: str) -> dict:
+    """This worker thread's dataset and localizer for a run, built on first use and kept;
+    a worker serving another dataset or config drops the old ones (memory: one run's)."""
+    key = (threading.get_ident(), root, cfg_json)
+    state = _CACHE.get(key)
+    if state is None:
+        from .evaluate import _open_state
+
+        state = _open_state(root, json.loads(cfg_json))
+        with _CACHE_LOCK:
+            for k in [k for k in _CACHE if k[1:] != key[1:]]:
+                del _CACHE[k]
+            _CACHE[key] = state
+    return state
+
+
+def localize_chunk_task(root: str, cfg_json: str, ids: Sequence[str]) -> list:
+    """The task a worker runs: localize ``ids`` with the cached state (Predictions)."""
+    from .evaluate import _localize_one
+
+    state = _state(root, cfg_json)
+    return [_localize_one(i, state) for i in ids]
+
+
+def _can_open(root: str) -> str:
+    """Run on every worker first: '' when the dataset opens there, else why not."""
+    try:
+        from .dataset import Dataset
+
+        Dataset(root)
+        return ""
+    except Exception as exc:  # noqa: BLE001 - reported to the client as text
+        return f"{type(exc).__name__}: {exc}"
+
+
+def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
+                on_result: Callable | None = None, *, retries: int = 2,
+                connect_timeout_s: float = 30.0) -> None:
+    """Localize ``ids`` on the cluster at ``address``, writing each prediction with
+    ``writer`` (a :class:`~bevclassic.dataset.PredictionWriter`) as its task finishes."""
+    distributed = _distributed()
+    from .evaluate import chunk_ids
+
+    try:
+        client = distributed.Client(address, timeout=f"{connect_timeout_s}s", set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise BevError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    futures = []
+    try:
+        try:
+            client.wait_for_workers(1, timeout=connect_timeout_s)
+        except TimeoutError:
+            raise BevError(f"the Dask scheduler at {address} has no workers "
+                           f"(waited {connect_timeout_s:g} s); start some with: dask worker {address}") from None
+        bad = {w: why for w, why in client.run(_can_open, root).items() if why}
+        if bad:
+            w, why = next(iter(bad.items()))
+            raise BevError(f"{len(bad)} Dask worker(s) cannot open the dataset {root} (every worker must see "
+                           f"it at this path), e.g. {w}: {why}")
+        n_workers = len(client.scheduler_info()["workers"])
+        cfg_json = json.dumps(cfg, sort_keys=True)
+        # submitted in window order: the scheduler runs earlier submissions first
+        futures = [client.submit(localize_chunk_task, root, cfg_json, chunk, pure=False, retries=retries,
+                                 key=f"bevclassic-localize-{chunk[0]}-{uuid.uuid4().hex[:12]}")
+                   for chunk in chunk_ids(list(ids), n_workers)]
+        for fut in distributed.as_completed(futures, loop=client.loop):
+            try:
+                preds = fut.result()
+            except distributed.KilledWorker as exc:
+                raise BevError(f"Dask gave up on a task after its workers died repeatedly ({exc}); finished "
+                               f"samples are kept in predictions.jsonl, re-run to resume") from None
+            for pred in preds:
+                writer.write(pred)
+                if on_result:
+                    on_result(pred)
+            fut.release()
+    finally:
+        if futures:
+            client.cancel([f for f in futures if not f.done()])
+        client.close()
