@@ -29,14 +29,14 @@ from typing import Callable, Sequence
 
 from .errors import BevError, MissingExtraError
 
-__all__ = ["run_on_dask", "localize_chunk_task"]
+__all__ = ["run_on_dask", "localize_chunk_task", "require_distributed"]
 
 #: (thread, dataset folder, config JSON) -> {"dataset", "localizer"} on a worker
 _CACHE: dict[tuple, dict] = {}
 _CACHE_LOCK = threading.Lock()
 
 
-def _distributed():
+def require_distributed():
     try:
         import distributed
     except ImportError as exc:
@@ -85,7 +85,7 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
                 connect_timeout_s: float = 30.0) -> None:
     """Localize ``ids`` on the cluster at ``address``, writing each prediction with
     ``writer`` (a :class:`~bevclassic.dataset.PredictionWriter`) as its task finishes."""
-    distributed = _distributed()
+    distributed = require_distributed()
     from .evaluate import chunk_ids
 
     try:

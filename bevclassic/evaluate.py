@@ -338,6 +338,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     from .localizer import Localizer, LocalizerConfig
 
     note = on_note or (lambda text: None)
+    if scheduler is not None:  # a missing extra is said before any work
+        from .dist import require_distributed
+
+        require_distributed()
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
     Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
     if limit is not None and limit < 0:

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from bevclassic._io import FolderLock, FolderLockedError
 from bevclassic.cli import main
 from bevclassic.dataset import read_predictions
 from test_pipeline import TEST_CONFIG, make_planted_dataset
@@ -107,6 +106,8 @@ def test_second_run_into_a_locked_folder_refuses_naming_the_first(planted, tmp_p
 
 
 def test_lock_is_exclusive_in_one_process_and_released(tmp_path):
+    from bevclassic._io import FolderLock, FolderLockedError
+
     with FolderLock(tmp_path) as lock:
         assert lock.took_over is None
         with pytest.raises(FolderLockedError) as e:
@@ -363,3 +364,12 @@ def test_auto_choice_order_and_failure():
         seg.segment(SensorInput(sensors={}, context={}))
     with pytest.raises(Exception, match="unknown key"):  # sub-stage options checked at once
         create("segmenter", "auto", {"lidar": {"bogus": 1}})
+
+
+def test_scheduler_without_dask_names_the_extra(planted, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import fails as if not installed
+    out = tmp_path / "run"
+    assert main(["eval", str(planted), "--out", str(out), "--scheduler", "tcp://127.0.0.1:9", *PLANTED_SET]) == 1
+    err = capsys.readouterr().err
+    assert "pip install 'bevclassic[dist]'" in err and "Traceback" not in err
+    assert not out.exists()
