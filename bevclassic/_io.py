@@ -134,7 +134,8 @@ def _describe(holder: dict) -> str:
     if not holder:
         return "a process that did not record itself"
     started = holder.get("started")
-    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(started)) if isinstance(started, (int, float)) else "?"
+    when = (time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(started))
+            if isinstance(started, (int, float)) else "?")
     return (f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}, started {when}: "
             f"{holder.get('command', '?')}")
 

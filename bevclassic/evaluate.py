@@ -21,8 +21,10 @@ One writer per run folder: the run holds ``run.lock`` (:class:`bevclassic._io.Fo
 from start to end; a second run into the same folder stops at once, naming the first.
 A non-empty folder that is not a run folder is refused rather than overwritten.
 
-Parallel: ``scheduler="tcp://host:port"`` runs the samples as tasks on a Dask cluster
-(:mod:`bevclassic.dist`); this process stays the only writer. ``workers > 1`` starts one process pool (``spawn``: a script calling
+Distributed: ``scheduler="tcp://host:port"`` runs the samples as tasks on a Dask
+cluster (:mod:`bevclassic.dist`); this process stays the only writer.
+
+Parallel: ``workers > 1`` starts one process pool (``spawn``: a script calling
 :func:`evaluate` must guard its entry point with ``if __name__ == "__main__":``); each worker opens the dataset
 itself and builds its own localizer. Samples are ordered by (map, window) and
 handed out in contiguous chunks, so a worker holds one map window (and the
@@ -123,6 +125,9 @@ def order_by_window(dataset: Dataset, samples: Sequence[Sample]) -> list[Sample]
     return [s for _, s in sorted(keyed, key=lambda t: t[0])]
 
 
+#: reason prefix of a sample that raised (retried on resume), as opposed to a declined one
+ERROR_PREFIX = "error: "
+
 # --- per-process state (worker or the main process when workers == 1) -----------------
 _STATE: dict = {}
 
@@ -196,10 +201,6 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
         return _failed_prediction(sample_id, f"{ERROR_PREFIX}{type(exc).__name__}: {exc}{where}",
                                   time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
-
-
-#: reason prefix of a sample that raised (retried on resume), as opposed to a declined one
-ERROR_PREFIX = "error: "
 
 
 def is_error(pred: Prediction) -> bool:

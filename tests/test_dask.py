@@ -126,7 +126,8 @@ def test_a_worker_dying_mid_run_loses_no_sample(cluster, town, tmp_path):
         addr = {w["name"]: a for a, w in watch.scheduler_info()["workers"].items()}["w1"]
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and t.is_alive():
-            lines = (out / "predictions.jsonl").read_bytes().count(b"\n") if (out / "predictions.jsonl").exists() else 0
+            pred = out / "predictions.jsonl"
+            lines = pred.read_bytes().count(b"\n") if pred.exists() else 0
             if lines >= 1 and watch.processing().get(addr):
                 os.kill(cluster["procs"]["w1"].pid, signal.SIGKILL)  # w1 dies holding a task
                 killed_busy = True
