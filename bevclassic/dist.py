@@ -99,7 +99,12 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
         except TimeoutError:
             raise BevError(f"the Dask scheduler at {address} has no workers "
                            f"(waited {connect_timeout_s:g} s); start some with: dask worker {address}") from None
-        bad = {w: why for w, why in client.run(_can_open, root).items() if why}
+        try:
+            answers = client.run(_can_open, root)
+        except Exception as exc:  # noqa: BLE001 - e.g. bevclassic not importable on a worker
+            raise BevError(f"the Dask workers at {address} cannot run bevclassic ({type(exc).__name__}: {exc}); "
+                           f"install the same bevclassic on every worker") from None
+        bad = {w: why for w, why in answers.items() if why}
         if bad:
             w, why = next(iter(bad.items()))
             raise BevError(f"{len(bad)} Dask worker(s) cannot open the dataset {root} (every worker must see "
@@ -116,6 +121,9 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
             except distributed.KilledWorker as exc:
                 raise BevError(f"Dask gave up on a task after its workers died repeatedly ({exc}); finished "
                                f"samples are kept in predictions.jsonl, re-run to resume") from None
+            except Exception as exc:  # noqa: BLE001 - a task that failed outside the per-sample handling
+                raise BevError(f"a Dask task failed after {retries} retries ({type(exc).__name__}: {exc}); "
+                               f"finished samples are kept in predictions.jsonl, re-run to resume") from None
             for pred in preds:
                 writer.write(pred)
                 if on_result:

@@ -322,8 +322,8 @@ def test_auto_picks_per_sample_and_eval_says_which(mixed, tmp_path, capsys):
 
     root, ids = mixed
     out = tmp_path / "run"
-    # the query-only preset cannot run on the lidar-only samples: refused up front
-    assert main(["eval", str(root), "--out", str(out), "--quiet"]) == 1
+    # the query segmenter cannot run on the lidar-only sample: refused up front
+    assert main(["eval", str(root), "--out", str(out), "--quiet", "--set", "segmenter.name=query"]) == 1
     assert "1 of 3 sample(s) lack" in capsys.readouterr().err
     assert main(["eval", str(root), "--out", str(out), "--quiet", "--no-plots",
                  "--set", "segmenter.name=auto"]) == 0
