@@ -2,18 +2,136 @@
 
 Unknown keys raise :class:`~bevclassic.errors.ConfigError` naming the key and the
 closest valid one, so a typo never silently falls back to a default.
+
+Every number given for an option is range-checked (:func:`option_range`): NaN and
+infinity are never accepted, and each int/float option has an allowed range, declared
+with the field (``option(1.5, gt=0)`` or ``field(metadata={"range": Range(...)})``) or
+else taken from the naming convention of :data:`NAME_RULES` (lengths, sigmas, radii,
+weights >= 0; fractions in [0, 1]; resolutions > 0; ints >= 0).
 """
 from __future__ import annotations
 
 import dataclasses
 import difflib
 import json
+import math
+import re
 import typing
-from typing import Any, Mapping
+from dataclasses import dataclass
+from typing import Any, Iterator, Mapping
 
 from .errors import ConfigError
 
-__all__ = ["from_mapping", "to_mapping", "parse_overrides", "apply_overrides", "fields_of"]
+__all__ = ["from_mapping", "to_mapping", "parse_overrides", "apply_overrides", "fields_of", "Range",
+           "option", "option_range", "check_options", "NAME_RULES"]
+
+
+@dataclass(frozen=True)
+class Range:
+    """Allowed values of a numeric option: ``lo``/``hi`` bounds (None = unbounded), each
+    inclusive unless ``*_open``. Every range excludes NaN and infinity."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def __contains__(self, v) -> bool:
+        try:
+            if not math.isfinite(v):
+                return False
+        except OverflowError:  # an int too large for a float
+            return False
+        if self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo):
+            return False
+        return not (self.hi is not None and (v >= self.hi if self.hi_open else v > self.hi))
+
+    def __str__(self) -> str:
+        if self.lo is None and self.hi is None:
+            return "a finite number"
+        lo = "(-inf" if self.lo is None else ("(" if self.lo_open else "[") + f"{self.lo:g}"
+        hi = "inf)" if self.hi is None else f"{self.hi:g}" + (")" if self.hi_open else "]")
+        return f"in {lo}, {hi}"
+
+
+ANY = Range()
+NON_NEGATIVE = Range(0.0)
+POSITIVE = Range(0.0, lo_open=True)
+UNIT = Range(0.0, 1.0)
+POSITIVE_INT = Range(1.0)
+#: stage options (``StageConfig.options``) are checked by the stage's own Config, which
+#: knows their names and ranges
+CHECKED_BY_CONSUMER = None
+
+#: Ranges by option name for fields that declare none, first match wins (ints fall
+#: back to >= 0, floats to any finite number). Names whose sign carries meaning are
+#: listed first: a negative ``marking_margin_m`` / ``min_channel_area_m2`` switches
+#: the retrievers' marking disc / structure test off, ``ground_z_m`` and ``ego_box_m``
+#: are coordinates.
+NAME_RULES: tuple[tuple[re.Pattern, Range | None], ...] = tuple((re.compile(p), r) for p, r in (
+    (r"^options$", CHECKED_BY_CONSUMER),
+    (r"^(ground_z_m|ego_box_m|marking_margin_m|min_channel_area_m2)$", ANY),
+    (r"(^|_)(fraction|fill)$|^ratio$|^min_valid_fraction$|^top_k_margin$", UNIT),
+    (r"(^|_)resolutions?$|^size_m$|^query_size_m$|^(range_)?step_m$|^stride_m$|_step_deg$"
+     r"|^heading_steps_deg$|^scales$|^cell_m$|^sigma_d$|^lr$|^epsilon$", POSITIVE),
+    (r"^(rotations|rotation_chunk|supersample|fine_factor|batch|batch_size|epochs|rings|n_azimuth|dim"
+     r"|heads|cells|tiny_channels|windows_per_sample|peaks|max_candidates|candidates|hypotheses"
+     r"|final_hypotheses)$", POSITIVE_INT),
+    (r"(_m|_m2|_px|_deg)$|sigma|radius|weight|spacing|power|_per_m$|^lambda_", NON_NEGATIVE),
+))
+
+
+def option(default: Any = dataclasses.MISSING, *, ge: float | None = None, gt: float | None = None,
+           le: float | None = None, lt: float | None = None, **kwargs) -> Any:
+    """A dataclass field with its allowed range, e.g. ``sigma_m: float = option(1.5, gt=0)``."""
+    rng = Range(gt if gt is not None else ge, lt if lt is not None else le, gt is not None, lt is not None)
+    return dataclasses.field(default=default, metadata={"range": rng, **kwargs.pop("metadata", {})},
+                             **kwargs)
+
+
+def option_range(f: dataclasses.Field, tp: Any = None) -> Range | None:
+    """The allowed range of numbers in option ``f`` (its declared one, else by name and type;
+    None: checked where the value is used)."""
+    declared = f.metadata.get("range") if f.metadata else None
+    if declared is not None:
+        return declared
+    for pattern, rng in NAME_RULES:
+        if pattern.search(f.name):
+            return rng
+    return NON_NEGATIVE if tp is int else ANY
+
+
+def check_options(obj, where: str = "config") -> None:
+    """Range-check every numeric field of a constructed config dataclass (for
+    ``__post_init__`` of configs that are also built directly, not only by
+    :func:`from_mapping`)."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        _check_range(getattr(obj, f.name), f, hints[f.name], f"{where}.{f.name}")
+
+
+def _numbers(value: Any, where: str) -> Iterator[tuple[str, Any]]:
+    """(location, number) for every int/float inside an option value (not inside nested
+    configs: those check their own fields)."""
+    if isinstance(value, bool) or dataclasses.is_dataclass(value):
+        return
+    if isinstance(value, (int, float)):
+        yield where, value
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            yield from _numbers(v, f"{where}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            yield from _numbers(v, f"{where}[{i}]")
+
+
+def _check_range(value: Any, f: dataclasses.Field, tp: Any, where: str) -> None:
+    rng = option_range(f, tp)
+    if rng is CHECKED_BY_CONSUMER:
+        return
+    for loc, v in _numbers(value, where):
+        if v not in rng:
+            raise ConfigError(f"{loc}: {v!r} is out of range (allowed: {rng})")
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
@@ -116,6 +234,7 @@ def from_mapping(cls, data: Mapping | None, *, where: str = "config"):
             hint = f"; did you mean '{close[0]}'?" if close else ""
             raise ConfigError(f"{where}: unknown key '{key}'{hint} (valid: {', '.join(sorted(known))})")
         kwargs[key] = _coerce(_merge_onto_default(known[key], value), hints[key], f"{where}.{key}")
+        _check_range(kwargs[key], known[key], hints[key], f"{where}.{key}")
     try:
         obj = cls(**kwargs)
     except (TypeError, ValueError) as e:
