@@ -78,14 +78,23 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError("file not found", file=path)
-    with open(path, encoding="utf-8") as f:
-        for i, text in enumerate(f, 1):
+    with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
+        for i, raw in enumerate(f, 1):
+            if i == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a byte-order mark some editors write
+                raw = raw[3:]
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise DatasetError(f"not UTF-8 text ({e.reason} at byte {e.start + 1})", file=path,
+                                   line=i) from None
             if not text.strip():
                 continue
             try:
                 yield i, json.loads(text)
             except json.JSONDecodeError as e:
                 raise DatasetError(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
+            except RecursionError:
+                raise DatasetError("JSON nested too deeply", file=path, line=i) from None
 
 
 # --- data model ------------------------------------------------------------------------
@@ -190,6 +199,11 @@ class Sample:
                 raise DatasetError("missing or non-string query", key=f"{k}.query", **where)
             if "rel_pose" not in h:
                 raise DatasetError("missing required key", key=f"{k}.rel_pose", **where)
+            if not h["query"]:
+                raise DatasetError("must be a non-empty path string", key=f"{k}.query", **where)
+            if h.get("query_valid") is not None and not isinstance(h["query_valid"], str):
+                raise DatasetError(f"must be a path string, got {h['query_valid']!r}", key=f"{k}.query_valid",
+                                   **where)
             history.append(HistoryFrame(h["query"], Pose2D.from_dict(h["rel_pose"], key=f"{k}.rel_pose", **where),
                                         h.get("query_valid")))
         context = d.get("context", {}) or {}
@@ -220,6 +234,14 @@ def _check_sensors(s, *, file, line):
                                key="sensors.lidar_format")
         if "T_ego_lidar" in s:
             _matrix(s["T_ego_lidar"], 4, file=file, line=line, key="sensors.T_ego_lidar")
+    hist = s.get("lidar_history") or []
+    if not isinstance(hist, list):
+        raise DatasetError("must be a list of {lidar, lidar_format, T_ego_lidar, rel_pose}", file=file,
+                           line=line, key="sensors.lidar_history")
+    for j, rec in enumerate(hist):
+        k = f"sensors.lidar_history[{j}]"
+        if not isinstance(rec, Mapping) or not isinstance(rec.get("lidar"), str) or not rec["lidar"]:
+            raise DatasetError("must be an object with a 'lidar' path string", file=file, line=line, key=k)
     cams = s.get("cameras", [])
     if not isinstance(cams, list):
         raise DatasetError("must be a list", file=file, line=line, key="sensors.cameras")
@@ -230,8 +252,40 @@ def _check_sensors(s, *, file, line):
         for req in ("name", "image", "K", "T_ego_cam"):
             if req not in c:
                 raise DatasetError("missing required key", file=file, line=line, key=f"{k}.{req}")
+        if not isinstance(c["image"], str) or not c["image"]:
+            raise DatasetError(f"must be a path string, got {c['image']!r}", file=file, line=line, key=f"{k}.image")
         _matrix(c["K"], 3, file=file, line=line, key=f"{k}.K")
         _matrix(c["T_ego_cam"], 4, file=file, line=line, key=f"{k}.T_ego_cam")
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_COLOR = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
+
+
+def png_header(path: Path) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding it."""
+    with open(path, "rb") as f:
+        head = f.read(26)
+    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise DatasetError(f"not a PNG file ({len(head)} bytes read)" if len(head) < 26 else "not a PNG file",
+                           file=path)
+    return (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), head[24], head[25])
+
+
+def sample_paths(s: "Sample") -> list[tuple[str, str]]:
+    """(key, path) of every file a sample names, as keyed in error messages."""
+    out = [("map", s.map)]
+    if s.query is not None:
+        out.append(("query", s.query))
+    if s.query_valid is not None:
+        out.append(("query_valid", s.query_valid))
+    for j, h in enumerate(s.history):
+        out.append((f"history[{j}].query", h.query))
+        if h.query_valid is not None:
+            out.append((f"history[{j}].query_valid", h.query_valid))
+    if s.sensors:
+        out.extend(_sensor_files(s.sensors))
+    return out
 
 
 # --- reader ----------------------------------------------------------------------------
@@ -241,6 +295,9 @@ class Dataset:
     Parameters
     ----------
     root : path to the dataset folder.
+    allow_outside : accept sample paths that are absolute or resolve (through ``..`` or a
+        symlink) outside the dataset folder. Format v1 says every path is relative to the
+        dataset folder, so by default such a path is an error naming its line and key.
 
     Notes
     -----
@@ -249,10 +306,13 @@ class Dataset:
     thousands of samples sharing one city map holds one map per process.
     """
 
-    def __init__(self, root: str | Path):
+    def __init__(self, root: str | Path, *, allow_outside: bool = False):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError("dataset folder not found", file=self.root)
+        self.allow_outside = allow_outside
+        self._real_root = os.path.realpath(self.root)
+        self._real_dirs: dict[str, str] = {}
         self.header = self._read_header()
         self.samples: list[Sample] = []
         seen: dict[str, int] = {}
@@ -260,9 +320,11 @@ class Dataset:
         for line, obj in read_jsonl(path):
             s = Sample.from_dict(obj, file=path, line=line)
             if s.id in seen:
-                raise DatasetError(f"duplicate id {s.id!r} (first on line {seen[s.id]})", file=path,
+                raise DatasetError(f"duplicate id {s.id!r}: also on line {seen[s.id]}", file=path,
                                    line=line, key="id")
             seen[s.id] = line
+            for key, rel in sample_paths(s):  # segmenters read sensor files by these paths too
+                self.resolve(rel, key=key, line=line)
             self.samples.append(s)
         self._by_id = {s.id: s for s in self.samples}
         self._map_cache: tuple[str, MapRaster] | None = None
@@ -305,6 +367,31 @@ class Dataset:
     def classes(self) -> tuple[str, ...]:
         return self.header.classes
 
+    def resolve(self, rel: str, *, key: str, line: int | None = None) -> Path:
+        """The file that the dataset path ``rel`` (of ``key`` on samples.jsonl ``line``) names.
+
+        Format v1: every path is relative to the dataset folder. An absolute path, or one
+        that leads out of the folder through ``..`` or a symlink, is a DatasetError unless
+        the dataset was opened with ``allow_outside=True``.
+        """
+        path = self.root / rel
+        if self.allow_outside:
+            return path
+        where = dict(file=self.root / "samples.jsonl", line=line, key=key)
+        hint = "(allow it with --allow-outside-paths / Dataset(..., allow_outside=True))"
+        if os.path.isabs(rel):
+            raise DatasetError(f"absolute path {rel!r}: format v1 paths are relative to the dataset "
+                               f"folder {hint}", **where)
+        parent = str(path.parent)
+        real_parent = self._real_dirs.get(parent)
+        if real_parent is None:  # one realpath per folder, one lstat per file: cheap for 100k samples
+            real_parent = self._real_dirs.setdefault(parent, os.path.realpath(parent))
+        real = (os.path.realpath(path) if os.path.islink(path)
+                else os.path.normpath(os.path.join(real_parent, path.name)))
+        if real != self._real_root and not real.startswith(self._real_root.rstrip(os.sep) + os.sep):
+            raise DatasetError(f"path {rel!r} leads outside the dataset folder (to {real}) {hint}", **where)
+        return path
+
     def path(self, rel: str) -> Path:
         return self.root / rel
 
@@ -312,9 +399,10 @@ class Dataset:
         """The georeference of a base map, from its sidecar JSON (the PNG is not read)."""
         if map_rel in self._frames:
             return self._frames[map_rel]
-        png = self.root / map_rel
-        sidecar = png.with_suffix(".json")
-        src = dict(file=self.root / "samples.jsonl", line=sample.line if sample else None, key="map")
+        line = sample.line if sample else None
+        png = self.resolve(map_rel, key="map", line=line)
+        sidecar = self.resolve(str(Path(map_rel).with_suffix(".json")), key="map", line=line)
+        src = dict(file=self.root / "samples.jsonl", line=line, key="map")
         if not png.is_file():
             raise DatasetError(f"map raster not found: {png}", **src)
         if not sidecar.is_file():
@@ -338,12 +426,9 @@ class Dataset:
         if self._map_cache is not None and self._map_cache[0] == map_rel:
             return self._map_cache[1]
         frame = self.map_frame(map_rel, sample=sample)
-        png = self.root / map_rel
+        png = self.resolve(map_rel, key="map", line=sample.line if sample else None)
+        self._check_map_header(map_rel, frame)  # before decoding: a wrong-size map is not allocated
         layers = read_bitmask_png(png, len(self.classes))
-        if layers.shape[1:] != frame.shape:
-            raise DatasetError(f"raster is {layers.shape[2]} x {layers.shape[1]} px but its sidecar "
-                               f"bounds at {frame.resolution} m/px need {frame.shape[1]} x {frame.shape[0]}",
-                               file=png)
         m = MapRaster(layers, self.classes, frame)
         self._map_cache = (map_rel, m)
         return m
@@ -368,21 +453,21 @@ class Dataset:
 
     def _load_query_png(self, rel: str, valid_rel: str | None, res: float, sample: Sample, key: str) -> BEVRaster:
         samples_path = self.root / "samples.jsonl"
-        layers = read_bitmask_png(self.root / rel, len(self.classes), key=key,
+        layers = read_bitmask_png(self.resolve(rel, key=key, line=sample.line), len(self.classes), key=key,
                                   file_for_errors=samples_path, line=sample.line)
         frame = EgoFrame(layers.shape[1:], res)
         valid = None
         if valid_rel is not None:
             import cv2
 
-            vp = self.root / valid_rel
+            vp = self.resolve(valid_rel, key=key + "_valid", line=sample.line)
             img = cv2.imread(str(vp), cv2.IMREAD_UNCHANGED) if vp.is_file() else None
             if img is None:
                 raise DatasetError(f"validity mask not found or unreadable: {vp}", file=samples_path,
-                                   line=sample.line, key=key + "_valid" if key == "query" else key)
+                                   line=sample.line, key=key + "_valid")
             if img.shape != frame.shape:
                 raise DatasetError(f"validity mask shape {img.shape} != query shape {frame.shape}",
-                                   file=samples_path, line=sample.line, key="query_valid")
+                                   file=samples_path, line=sample.line, key=key + "_valid")
             valid = img > 0
         return BEVRaster(layers.astype(np.float32), self.classes, frame, valid)
 
@@ -398,50 +483,135 @@ class Dataset:
                                       f"history[{j}].query"), h.rel_pose)
                 for j, h in enumerate(sample.history)]
 
-    def sensor_path(self, rel: str) -> Path:
-        return self.root / rel
+    def sensor_path(self, rel: str, *, key: str = "sensors", sample: Sample | None = None) -> Path:
+        return self.resolve(rel, key=key, line=sample.line if sample else None)
+
+    # -- dataset-wide checks ----------------------------------------------------------------
+    def _check_map_header(self, map_rel: str, frame: MapFrame) -> None:
+        """The map PNG is 8-bit single-channel and as large as its sidecar says (header only)."""
+        png = self.root / map_rel
+        if not png.is_file():
+            raise DatasetError(f"map raster not found: {png}", file=png)
+        w, h, depth, color = png_header(png)
+        if depth != 8 or color != 0:
+            raise DatasetError(f"must be a single-channel 8-bit PNG bitmask, got {_PNG_COLOR.get(color, color)} "
+                               f"at {depth} bit", file=png)
+        if (h, w) != frame.shape:
+            raise DatasetError(f"raster is {w} x {h} px but its sidecar bounds at {frame.resolution} m/px "
+                               f"need {frame.shape[1]} x {frame.shape[0]} ({png.with_suffix('.json').name})",
+                               file=png)
+
+    def check_map(self, map_rel: str, *, sample: Sample | None = None, decode: bool = False) -> MapFrame:
+        """Sidecar and PNG header of one map (and, with ``decode``, its pixels' class bits)."""
+        frame = self.map_frame(map_rel, sample=sample)
+        self._check_map_header(map_rel, frame)
+        if decode:
+            self.load_map(map_rel, sample=sample)
+        return frame
+
+    def check_query_shape(self, sample: Sample, resolutions_m: Sequence[float] = ()) -> None:
+        """The query PNG (header only) can be block-averaged to each of ``resolutions_m``
+        (what the retriever does); a missing file is left to the loader."""
+        if sample.query is None:
+            return
+        png = self.root / sample.query
+        if not png.is_file():
+            return
+        where = dict(file=self.root / "samples.jsonl", line=sample.line, key="query")
+        try:
+            w, h, depth, color = png_header(png)
+        except DatasetError as e:
+            raise DatasetError(e.reason, **where) from None
+        res = sample.query_resolution_m
+        for r in sorted(resolutions_m, reverse=True):  # the coarsest is the strictest
+            f = r / res
+            if abs(f - round(f)) > 1e-6 or h % round(f) or w % round(f):
+                raise DatasetError(f"query {png.name} is {w} x {h} px at {res:g} m/px ({w * res:g} m x "
+                                   f"{h * res:g} m); the localizer's retriever block-averages it to "
+                                   f"{r:g} m pixels, so each edge must be a whole multiple of {r:g} m "
+                                   f"(e.g. 200 x 200 px at 0.5 m/px)", **where)
+
+    def preflight(self, *, query_resolutions_m: Sequence[float] = ()) -> None:
+        """Stop before localizing anything on an error that every sample would hit.
+
+        Checks: at least one sample; every map's sidecar and PNG header (size, 8-bit
+        single channel); the class bits of the first map (when at most 64 Mpx) and of
+        the first query (fewer classes declared than the rasters use); every query's
+        size against ``query_resolutions_m`` (PNG headers only). Cheap: no query is
+        decoded but the first, and at most one map is held in memory.
+        """
+        path = self.root / "samples.jsonl"
+        if not self.samples:
+            raise DatasetError("no samples: the file holds no sample line", file=path)
+        first_map = True
+        for s in self.samples:
+            if s.map not in self._frames:
+                frame = self.check_map(s.map, sample=s)
+                if first_map and frame.shape[0] * frame.shape[1] <= 64_000_000:
+                    self.load_map(s.map, sample=s)
+                first_map = False
+        first = next((s for s in self.samples if s.query is not None and (self.root / s.query).is_file()), None)
+        if first is not None:
+            self.load_query(first)
+        for s in self.samples:
+            self.check_query_shape(s, query_resolutions_m)
 
 
-def validate_dataset(root: str | Path, *, deep: bool = True) -> tuple[Dataset | None, list[str], dict]:
+def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool = False,
+                     query_resolutions_m: Sequence[float] = ()) -> tuple[Dataset | None, list[str], dict]:
     """Check a dataset against format v1.
 
     Returns ``(dataset or None, errors, summary)``. With ``deep`` every referenced file
-    is opened and every raster's shape checked; errors are collected, not stopped at.
+    is opened and every raster's shape checked (each query's size also against
+    ``query_resolutions_m``, the retriever's resolutions, see
+    :func:`bevclassic.registry.query_resolutions`); errors are collected, not stopped at.
+    An error of a map is reported once, with the number of samples that use the map.
     """
     errors: list[str] = []
     try:
-        ds = Dataset(root)
+        ds = Dataset(root, allow_outside=allow_outside)
     except (DatasetError, InputError) as e:
         return None, [str(e)], {}
     samples_path = ds.root / "samples.jsonl"
-    maps = {}
+    if not ds.samples:
+        errors.append(str(DatasetError("no samples: the file holds no sample line", file=samples_path)))
+    maps: dict[str, MapFrame] = {}
+    bad_maps: dict[str, list] = {}  # map -> [error, samples using it]
     present = {k: 0 for k in ("window", "pose", "query", "history", "context", "sensors", "query_valid")}
     for s in ds.samples:
         for k in present:
             if getattr(s, k):
                 present[k] += 1
+        if s.map in bad_maps:
+            bad_maps[s.map][1] += 1
+            continue
         try:
             if s.map not in maps:
-                maps[s.map] = ds.map_frame(s.map, sample=s)
-                if deep:
-                    ds.load_map(s.map, sample=s)
+                try:
+                    maps[s.map] = ds.check_map(s.map, sample=s, decode=deep)
+                except (DatasetError, InputError) as e:
+                    bad_maps[s.map] = [e, 1]
+                    continue
             ds.window_bounds(s)
             if deep and s.query is not None:
+                ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
                 if s.history:
-                    for hq, _ in ds.load_history(s):
+                    for j, (hq, _) in enumerate(ds.load_history(s)):
                         if hq.shape != q.shape:
                             raise DatasetError(f"history raster shape {hq.shape} != query shape {q.shape}",
-                                               file=samples_path, line=s.line, key="history")
+                                               file=samples_path, line=s.line, key=f"history[{j}].query")
             if deep and s.sensors:
                 for key, rel in _sensor_files(s.sensors):
-                    if not (ds.root / rel).is_file():
+                    if not ds.resolve(rel, key=key, line=s.line).is_file():
                         raise DatasetError(f"sensor file not found: {ds.root / rel}", file=samples_path,
                                            line=s.line, key=key)
         except (DatasetError, InputError) as e:
             errors.append(str(e))
-    summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps), "classes": list(ds.classes),
-               "grid_cells": ds.header.grid_cells, "optional_fields": present,
+    for m, (e, n) in bad_maps.items():
+        errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
+    summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
+               "classes": list(ds.classes), "grid_cells": ds.header.grid_cells, "optional_fields": present,
                "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)}}
     return ds, errors, summary
 
@@ -620,7 +790,7 @@ class Prediction:
 
 
 def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dict[str, Prediction]:
-    """Read predictions.jsonl into {id: Prediction}; a later line for the same id wins.
+    """Read predictions.jsonl into {id: Prediction}; an id on two lines is an error naming both.
 
     A run killed mid-write can leave a last line without its newline. With
     ``repair_torn_tail`` such a line is cut off (it is re-done on resume); anywhere else a
@@ -641,8 +811,13 @@ def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dic
             with open(path, "r+b") as f:
                 f.truncate(cut)
     out: dict[str, Prediction] = {}
+    lines: dict[str, int] = {}
     for line, obj in read_jsonl(path):
         p = Prediction.from_dict(obj, file=path, line=line)
+        if p.id in lines:
+            raise InputError(f"duplicate id {p.id!r}: also on line {lines[p.id]} (two runs wrote into one "
+                             f"folder?)", file=path, line=line, key="id")
+        lines[p.id] = line
         out[p.id] = p
     return out
 

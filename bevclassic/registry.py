@@ -18,7 +18,7 @@ from .config import from_mapping, to_mapping
 from .errors import ConfigError
 
 __all__ = ["KINDS", "register", "get", "create", "available", "plugin_errors", "describe",
-           "load_plugins"]
+           "load_plugins", "query_resolutions"]
 
 KINDS = ("segmenter", "retriever", "aligner")
 ENTRY_POINT_GROUP = "bevclassic.plugins"
@@ -137,3 +137,32 @@ def describe(kind: str) -> list[dict]:
         out.append({"kind": kind, "name": name, "source": e.source, "summary": e.summary,
                     "config": defaults})
     return out
+
+
+def _resolution_values(obj) -> list[float]:
+    out = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out += _resolution_values(v)
+        elif f.name == "resolution" or f.name.endswith("_resolution"):
+            out.append(float(v))
+        elif f.name == "resolutions":
+            out += [float(r) for r in v]
+    return out
+
+
+def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
+    """Resolutions (m/px) to which a localizer config's retriever block-averages the
+    sample's query raster, so each query edge must be a whole multiple of each.
+
+    Read from the retriever's options by the naming convention of the built-in
+    retrievers (``resolution``, ``*_resolution``, ``resolutions``). Empty when the
+    query raster is not used as is (a sensor segmenter builds its own BEV).
+    """
+    seg, ret = config.get("segmenter") or {}, config.get("retriever") or {}
+    if seg.get("name", "query") != "query" or "name" not in ret:
+        return ()
+    cfg = from_mapping(get("retriever", ret["name"]).cls.Config, ret.get("options") or {},
+                       where=f"retriever[{ret['name']}]")
+    return tuple(sorted(set(_resolution_values(cfg))))

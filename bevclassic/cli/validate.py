@@ -9,12 +9,30 @@ def add_arguments(p):
     p.add_argument("dataset", help="dataset folder (with dataset.json and samples.jsonl)")
     p.add_argument("--shallow", action="store_true", help="do not open rasters and sensor files")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--preset", default=None,
+                   help="check the query sizes against this preset's retriever (default: fast)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override as for eval, e.g. --set retriever.name=correlation")
+    p.add_argument("--allow-outside-paths", action="store_true",
+                   help="accept sample paths that are absolute or lead outside the dataset folder")
 
 
 def run(args) -> int:
+    from ..config import parse_overrides
     from ..dataset import validate_dataset
+    from ..errors import ConfigError
+    from ..presets import resolve
+    from ..registry import query_resolutions
 
-    _, errors, summary = validate_dataset(args.dataset, deep=not args.shallow)
+    try:
+        _, config = resolve(args.preset, parse_overrides(args.overrides))
+        resolutions = query_resolutions(config)
+    except ConfigError as e:
+        print(f"bevclassic validate: error: {e}", file=sys.stderr)
+        return 2
+    _, errors, summary = validate_dataset(args.dataset, deep=not args.shallow,
+                                          allow_outside=args.allow_outside_paths,
+                                          query_resolutions_m=resolutions)
     if errors:
         for e in errors:
             print(e, file=sys.stderr)

@@ -1,0 +1,301 @@
+"""Bad input a careful user would invent, run through the CLI in-process: each probe ends
+in the right result or a one-line message naming the file, line and key, exit 1 or 2,
+never a traceback. A growing table (issue 15): add a row for every new probe.
+
+Each row: (probe id, how the hand-made dataset is broken, command, exit code, fragments
+that the message must hold). ``{root}`` in a fragment is the dataset folder.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from bevclassic.cli import main
+from bevclassic.dataset import Dataset, read_predictions
+from bevclassic.errors import DatasetError, InputError
+from test_dataset import _hand_made
+
+S = "samples.jsonl"
+
+
+# --- how to break a dataset -------------------------------------------------------------
+def _lines(root):
+    return [json.loads(t) for t in (root / S).read_text().splitlines() if t.strip()]
+
+
+def _write_lines(root, lines):
+    (root / S).write_text("".join((ln if isinstance(ln, str) else json.dumps(ln)) + "\n" for ln in lines))
+
+
+def sample(i=0, **changes):
+    """Line ``i`` of samples.jsonl with ``changes`` (a value of ... deletes the key)."""
+    def go(root):
+        lines = _lines(root)
+        for k, v in changes.items():
+            if v is ...:
+                lines[i].pop(k, None)
+            else:
+                lines[i][k] = v(root) if callable(v) else v
+        _write_lines(root, lines)
+    return go
+
+
+def raw_samples(data: bytes):
+    def go(root):
+        (root / S).write_bytes(data)
+    return go
+
+
+def header(**changes):
+    def go(root):
+        d = json.loads((root / "dataset.json").read_text())
+        d.update(changes)
+        (root / "dataset.json").write_text(json.dumps(d))
+    return go
+
+
+def sidecar(**changes):
+    def go(root):
+        p = root / "maps" / "town.json"
+        d = json.loads(p.read_text())
+        d.update(changes)
+        p.write_text(json.dumps(d))
+    return go
+
+
+def image(rel, img):
+    def go(root):
+        if img is None:
+            (root / rel).write_bytes(b"")
+        else:
+            cv2.imwrite(str(root / rel), img)
+    return go
+
+
+def symlink_out(rel):
+    """``rel`` becomes a symlink to a file outside the dataset folder."""
+    def go(root):
+        outside = root.parent / "outside.png"
+        outside.write_bytes((root / rel).read_bytes())
+        (root / rel).unlink()
+        os.symlink(outside, root / rel)
+    return go
+
+
+def outside_file(root):
+    (root.parent / "outside").mkdir(exist_ok=True)
+    cv2.imwrite(str(root.parent / "outside" / "x.png"), np.zeros((200, 200), np.uint8))
+    return "../outside/x.png"
+
+
+def both(*fs):
+    def go(root):
+        for f in fs:
+            f(root)
+    return go
+
+
+def lidar_sample(**sensors):
+    base = {"lidar": "sensors/a.bin", "lidar_format": "kitti_bin"}
+    base.update(sensors)
+
+    def go(root):
+        (root / "sensors").mkdir(exist_ok=True)
+        np.zeros((10, 4), np.float32).tofile(root / "sensors" / "a.bin")
+        sample(0, sensors=base)(root)
+    return go
+
+
+CAM = {"name": "CAM_FRONT", "image": "sensors/c.jpg", "K": np.eye(3).tolist(), "T_ego_cam": np.eye(4).tolist()}
+RGB = np.zeros((200, 200, 3), np.uint8)
+Q150 = np.zeros((120, 150), np.uint8)
+
+# --- the table ----------------------------------------------------------------------------
+PROBES = [
+    # paths outside the dataset folder (format v1: every path is relative to it)
+    ("query ../outside", sample(0, query=outside_file), "validate", 1,
+     [f"{S}:1", "key 'query'", "'../outside/x.png' leads outside the dataset folder", "--allow-outside-paths"]),
+    ("query absolute", sample(0, query=lambda r: str(r / "queries" / "s0.png")), "validate", 1,
+     [f"{S}:1", "key 'query'", "absolute path"]),
+    ("query symlink out", symlink_out("queries/s0.png"), "validate", 1,
+     [f"{S}:1", "key 'query'", "leads outside the dataset folder"]),
+    ("query ../outside, eval", sample(0, query=outside_file), "eval", 1, [f"{S}:1", "key 'query'", "outside"]),
+    ("map ..", sample(1, map="maps/../../ds2/maps/town.png"), "validate", 1, [f"{S}:2", "key 'map'", "outside"]),
+    ("sidecar symlink out", symlink_out("maps/town.json"), "validate", 1, [f"{S}:1", "key 'map'", "outside"]),
+    ("history query ..", sample(0, history=[{"query": "../x.png", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'history[0].query'", "outside"]),
+    ("query_valid ..", sample(0, query_valid="queries/../../v.png"), "validate", 1,
+     [f"{S}:1", "key 'query_valid'", "outside"]),
+    ("history query_valid not a string",
+     sample(0, history=[{"query": "queries/s0_prev.png", "query_valid": 3, "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'history[0].query_valid'", "path string"]),
+    ("lidar ..", lidar_sample(lidar="../a.bin"), "validate", 1, [f"{S}:1", "key 'sensors.lidar'", "outside"]),
+    ("camera image absolute", lidar_sample(cameras=[dict(CAM, image="/etc/passwd")]), "validate", 1,
+     [f"{S}:1", "key 'sensors.cameras[0].image'", "absolute"]),
+    ("camera image not a string", lidar_sample(cameras=[dict(CAM, image=7)]), "validate", 1,
+     [f"{S}:1", "key 'sensors.cameras[0].image'", "path string"]),
+    ("lidar_history not objects", lidar_sample(lidar_history=["sensors/a.bin"]), "validate", 1,
+     [f"{S}:1", "key 'sensors.lidar_history[0]'"]),
+    ("lidar_history ..", lidar_sample(lidar_history=[{"lidar": "../../b.bin", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'sensors.lidar_history[0].lidar'", "outside"]),
+    ("lidar file missing", lidar_sample(lidar="sensors/none.bin"), "validate", 1,
+     [f"{S}:1", "key 'sensors.lidar'", "sensor file not found"]),
+    # query rasters the pipeline cannot use
+    ("query 150 x 120", both(image("queries/s0.png", Q150), image("queries/s0_prev.png", Q150)), "validate", 1,
+     [f"{S}:1", "key 'query'", "150 x 120 px", "whole multiple of 4 m"]),
+    ("query 150 x 120, eval", both(image("queries/s0.png", Q150), image("queries/s0_prev.png", Q150)), "eval", 1,
+     [f"{S}:1", "key 'query'", "150 x 120 px"]),
+    ("query_resolution_m 0.3", sample(0, query_resolution_m=0.3), "validate", 1,
+     [f"{S}:1", "key 'query'", "at 0.3 m/px", "whole multiple"]),
+    ("query_resolution_m 0", sample(0, query_resolution_m=0), "validate", 1,
+     [f"{S}:1", "key 'query_resolution_m'", "positive"]),
+    ("query_resolution_m string", sample(0, query_resolution_m="0.5"), "validate", 1,
+     [f"{S}:1", "key 'query_resolution_m'", "finite number"]),
+    ("query 0-byte PNG", image("queries/s0.png", None), "validate", 1, [f"{S}:1", "key 'query'", "not a PNG file"]),
+    ("query 0-byte PNG, shallow", image("queries/s0.png", None), "validate-shallow", 0, []),
+    ("query RGB PNG", image("queries/s0.png", RGB), "validate", 1,
+     [f"{S}:1", "key 'query'", "single-channel 8-bit"]),
+    ("query 16-bit PNG", image("queries/s0.png", np.zeros((200, 200), np.uint16)), "validate", 1,
+     [f"{S}:1", "key 'query'", "single-channel 8-bit"]),
+    ("history frame missing", sample(0, history=[{"query": "queries/gone.png", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'history[0].query'", "not found"]),
+    ("history shape differs", image("queries/s0_prev.png", np.zeros((160, 160), np.uint8)), "validate", 1,
+     [f"{S}:1", "key 'history[0].query'", "!= query shape"]),
+    ("query sets bit 6 of 6 classes", image("queries/s0.png", np.full((200, 200), 64, np.uint8)), "validate", 1,
+     [f"{S}:1", "key 'query'", "bits above the 6 declared classes"]),
+    # maps: dataset-wide, stop eval before localizing; validate reports them once
+    ("map wrong size, eval", image("maps/town.png", np.zeros((400, 500), np.uint8)), "eval", 1,
+     ["town.png", "raster is 500 x 400 px", "need 600 x 400"]),
+    ("map wrong size, validate", image("maps/town.png", np.zeros((400, 500), np.uint8)), "validate", 1,
+     ["raster is 500 x 400 px", "used by 2 samples", "1 error(s)"]),
+    ("map 0-byte PNG, eval", image("maps/town.png", None), "eval", 1, ["town.png", "not a PNG file (0 bytes read)"]),
+    ("map RGB PNG, eval", image("maps/town.png", np.zeros((400, 600, 3), np.uint8)), "eval", 1,
+     ["town.png", "single-channel 8-bit PNG", "RGB"]),
+    ("fewer classes declared, eval", header(classes=["drivable_area", "ped_crossing", "walkway", "stop_line",
+                                                     "carpark_area"]), "eval", 1,
+     ["town.png", "sets bits above the 5 declared classes"]),
+    ("sidecar missing, eval", lambda r: (r / "maps" / "town.json").unlink(), "eval", 1,
+     [f"{S}:1", "key 'map'", "sidecar not found"]),
+    ("resolution_m negative", sidecar(resolution_m=-0.5), "validate", 1, ["town.json", "key 'resolution_m'", "positive"]),
+    ("resolution_m huge", sidecar(resolution_m=1e9), "validate", 1, ["town.json", "key 'bounds'"]),
+    ("resolution_m NaN", sidecar(resolution_m=float("nan")), "validate", 1, ["town.json", "key 'resolution_m'", "finite"]),
+    ("bounds x_max < x_min", sidecar(bounds=[1300, 2000, 1000, 2200]), "validate", 1,
+     ["town.json", "key 'bounds'", "x_max > x_min"]),
+    ("bounds 3 numbers", sidecar(bounds=[0, 0, 1]), "validate", 1, ["town.json", "key 'bounds'"]),
+    ("map is a folder", sample(0, map="maps"), "validate", 1, [f"{S}:1", "key 'map'", "not found"]),
+    # samples.jsonl lines
+    ("empty samples.jsonl", raw_samples(b""), "validate", 1, [S, "no samples"]),
+    ("empty samples.jsonl, eval", raw_samples(b"\n\n"), "eval", 1, [S, "no samples"]),
+    ("duplicate sample id", sample(1, id="s0"), "validate", 1, [f"{S}:2", "key 'id'", "duplicate id 's0': also on line 1"]),
+    ("id not a string", sample(0, id=5), "validate", 1, [f"{S}:1", "key 'id'", "non-empty string"]),
+    ("id missing", sample(1, id=...), "validate", 1, [f"{S}:2", "key 'id'", "missing"]),
+    ("no query and no sensors", sample(1, query=...), "validate", 1, [f"{S}:2", "'query' or 'sensors'"]),
+    ("pose x a string", sample(0, pose={"x": "1", "y": 2, "yaw": 0}), "validate", 1, [f"{S}:1", "key 'pose.x'"]),
+    ("pose NaN", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png", '
+                             b'"pose": {"x": NaN, "y": 0, "yaw": 0}}\n'), "validate", 1, [f"{S}:1", "key 'pose.x'"]),
+    ("rel_pose yaw Infinity", raw_samples(
+        b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png", "history": [{"query": '
+        b'"queries/s0_prev.png", "rel_pose": {"x": 0, "y": 0, "yaw": Infinity}}]}\n'), "validate", 1,
+     [f"{S}:1", "key 'history[0].rel_pose.yaw'"]),
+    ("window NaN", sample(0, window=[1000, 2000, float("nan"), 2200]), "validate", 1, [f"{S}:1", "key 'window[2]'"]),
+    ("window outside map", sample(0, window=[0, 0, 500, 500]), "validate", 1, [f"{S}:1", "key 'window'", "not inside"]),
+    ("window upside down", sample(0, window=[1200, 2000, 1000, 2200]), "validate", 1,
+     [f"{S}:1", "key 'window'", "x_max > x_min"]),
+    ("context night 'yes'", sample(0, context={"night": "yes"}), "validate", 1, [f"{S}:1", "key 'context.night'"]),
+    ("history not a list", sample(0, history={"query": "queries/s0.png"}), "validate", 1, [f"{S}:1", "key 'history'"]),
+    ("line is a list", raw_samples(b'[1, 2]\n'), "validate", 1, [f"{S}:1", "must be a JSON object"]),
+    ("line is a string", raw_samples(b'"s0"\n'), "validate", 1, [f"{S}:1", "must be a JSON object"]),
+    ("malformed JSON line 2", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png"}\n{"id": \n'),
+     "validate", 1, [f"{S}:2", "malformed JSON"]),
+    ("not UTF-8 on line 2", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png"}\n'
+                                        b'{"id": "\xff"}\n'), "validate", 1, [f"{S}:2", "not UTF-8"]),
+    ("nested 100000 deep", raw_samples(b"[" * 100000 + b"]" * 100000 + b"\n"), "validate", 1,
+     [f"{S}:1", "nested too deeply"]),
+    ("lidar_format bogus", lidar_sample(lidar_format="las"), "validate", 1, [f"{S}:1", "key 'sensors.lidar_format'"]),
+    ("T_ego_lidar NaN", lidar_sample(T_ego_lidar=[[float("nan")] * 4] * 4), "validate", 1,
+     [f"{S}:1", "key 'sensors.T_ego_lidar'"]),
+    # the right result: what a careful editor writes is still a valid dataset
+    ("BOM", lambda r: (r / S).write_bytes(b"\xef\xbb\xbf" + (r / S).read_bytes()), "validate", 0, []),
+    ("CRLF", lambda r: (r / S).write_bytes((r / S).read_bytes().replace(b"\n", b"\r\n")), "validate", 0, []),
+    ("blank lines", lambda r: (r / S).write_bytes(b"\n" + (r / S).read_bytes().replace(b"\n", b"\n\n")), "validate", 0, []),
+    # dataset.json
+    ("classes duplicated", header(classes=["a", "a"]), "validate", 1, ["dataset.json", "key 'classes'", "distinct"]),
+    ("classes 9", header(classes=[f"c{i}" for i in range(9)]), "validate", 1, ["dataset.json", "key 'classes'", "1-8"]),
+    ("classes not strings", header(classes=[1, 2]), "validate", 1, ["dataset.json", "key 'classes'"]),
+    ("grid_cells 0", header(grid_cells=0), "validate", 1, ["dataset.json", "key 'grid_cells'"]),
+    ("grid_cells 2.5", header(grid_cells=2.5), "validate", 1, ["dataset.json", "key 'grid_cells'"]),
+    ("version 2", header(version=2), "validate", 1, ["dataset.json", "key 'version'"]),
+    ("dataset.json missing", lambda r: (r / "dataset.json").unlink(), "validate", 1, ["dataset.json", "not found"]),
+    ("dataset folder missing", lambda r: None, "validate-missing", 1, ["dataset folder not found"]),
+]
+
+
+@pytest.mark.parametrize("mutate,command,code,fragments", [p[1:] for p in PROBES], ids=[p[0] for p in PROBES])
+def test_probe(tmp_path, capsys, mutate, command, code, fragments):
+    root = _hand_made(tmp_path / "ds")
+    mutate(root)
+    if command == "validate":
+        argv = ["validate", str(root)]
+    elif command == "validate-shallow":  # no raster is opened
+        argv = ["validate", str(root), "--shallow"]
+    elif command == "validate-missing":
+        argv = ["validate", str(tmp_path / "nope")]
+    else:  # eval: a dataset-wide error must stop the run before localizing anything
+        argv = ["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots"]
+    assert main(argv) == code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    for frag in fragments:
+        assert frag.format(root=root) in err, err
+    if code:
+        # one line per error, then the count line (validate) / one line (eval)
+        assert all(ln.startswith(("bevclassic", str(tmp_path), "/")) or "error(s) in" in ln
+                   for ln in err.strip().splitlines()), err
+    if command == "eval" and code:
+        assert not (tmp_path / "run" / "predictions.jsonl").exists()
+
+
+def test_outside_paths_are_refused_when_loading_and_allowed_explicitly(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    sample(0, query=outside_file)(root)
+    with pytest.raises(DatasetError, match=r"samples\.jsonl:1, key 'query': path '\.\./outside/x\.png' leads outside"):
+        Dataset(root)
+    ds = Dataset(root, allow_outside=True)
+    assert ds.load_query(ds["s0"]).shape == (200, 200)
+    assert main(["validate", str(root), "--allow-outside-paths"]) == 0
+    assert "format v1, valid" in capsys.readouterr().out
+
+
+def test_map_error_is_reported_once_for_all_its_samples(tmp_path):
+    from bevclassic.dataset import validate_dataset
+
+    root = _hand_made(tmp_path / "ds")
+    sample(1, query="queries/s0.png")(root)
+    image("maps/town.png", np.zeros((400, 500), np.uint8))(root)
+    _, errors, _ = validate_dataset(root)
+    assert len(errors) == 1 and "used by 2 samples" in errors[0], errors
+
+
+def test_duplicate_prediction_ids_name_the_file_and_both_lines(tmp_path):
+    p = tmp_path / "predictions.jsonl"
+    p.write_text('{"id": "a", "ok": false}\n{"id": "b", "ok": false}\n{"id": "a", "ok": false}\n')
+    with pytest.raises(InputError, match=r"predictions\.jsonl:3, key 'id': duplicate id 'a': also on line 1"):
+        read_predictions(p)
+
+
+def test_preflight_reads_headers_not_pixels(tmp_path, monkeypatch):
+    """Dataset-wide checks decode one map and one query, not every query."""
+    import bevclassic.dataset as D
+
+    root = _hand_made(tmp_path / "ds")
+    lines = _lines(root)
+    _write_lines(root, lines + [dict(lines[1], id=f"x{i}") for i in range(20)])
+    decoded = []
+    real = D.read_bitmask_png
+    monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
+    D.Dataset(root).preflight(query_resolutions_m=(4.0,))
+    assert len(decoded) == 2, decoded
