@@ -299,3 +299,34 @@ def test_preflight_reads_headers_not_pixels(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
     D.Dataset(root).preflight(query_resolutions_m=(4.0,))
     assert len(decoded) == 2, decoded
+
+
+# --- train-retriever: every option is checked before a dataset is read -------------------
+@pytest.mark.parametrize("argv,fragment", [
+    (["--lr", "-1"], "train-retriever.lr: -1.0 is out of range (allowed: in (0, inf))"),
+    (["--lr", "nan"], "train-retriever.lr: nan is out of range"),
+    (["--lr", "inf"], "train-retriever.lr: inf is out of range"),
+    (["--batch-size", "0"], "train-retriever.batch_size: 0 is out of range (allowed: in [1, inf))"),
+    (["--epochs", "0"], "train-retriever.epochs: 0 is out of range (allowed: in [1, inf))"),
+    (["--windows-per-sample", "0"], "train-retriever.windows_per_sample: 0"),
+    (["--threads", "-2"], "--threads must be >= 0"),
+    (["--set", "model.dim=0"], "train-retriever.model.dim: 0"),
+    (["--set", "sigma_d=0"], "train-retriever.sigma_d: 0.0 is out of range (allowed: in (0, inf))"),
+    (["--set", "weight_decay=-1e-4"], "train-retriever.weight_decay: -0.0001"),
+], ids=lambda v: " ".join(v) if isinstance(v, list) else None)
+def test_train_retriever_refuses_bad_options_up_front(tmp_path, capsys, argv, fragment):
+    pytest.importorskip("torch")
+    model = tmp_path / "m.pt"
+    assert main(["train-retriever", str(tmp_path / "not-read"), "--out", str(model), "--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err and "not found" not in err, err
+    assert not model.exists()
+
+
+def test_train_config_built_in_code_is_checked_too():
+    pytest.importorskip("torch")
+    from bevclassic.errors import ConfigError
+    from bevclassic.learned.train import TrainConfig
+
+    with pytest.raises(ConfigError, match=r"TrainConfig\.batch_size: 0"):
+        TrainConfig(batch_size=0)

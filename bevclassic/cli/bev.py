@@ -49,7 +49,7 @@ def add_arguments(p):
     p.add_argument("--history", type=int, default=None,
                    help="earlier sweeps of sensors.lidar_history to accumulate (default: the segmenter's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="segmenter option, e.g. --set bev.road_tol_m=0.05 (repeatable)")
+                   help="segmenter option, e.g. --set bev.ground_tol_m=0.15 (repeatable)")
     hook, _ = _camera_hooks()
     if hook is not None:
         hook(p)

@@ -11,7 +11,7 @@ def add_arguments(p):
                    help="preset name (see `bevclassic presets`) or a JSON config file; default: fast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set frames=4 --set aligner.name=orb "
-                        "--set retriever.options.levels=3 (repeatable; values parsed as JSON)")
+                        "--set retriever.options.coarse_rotations=72 (repeatable; values parsed as JSON)")
     p.add_argument("--workers", type=int, default=1, help="processes (one pool; default 1)")
     p.add_argument("--limit", type=int, default=None, help="only the first N samples")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")

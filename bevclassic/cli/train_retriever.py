@@ -29,8 +29,8 @@ def add_arguments(p):
     p.add_argument("--backbone-weights", metavar="PATH",
                    help="local DINOv2 ViT/14 checkpoint (for --backbone dinov2; nothing is downloaded)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="any training option, e.g. sigma_d=30, lambda_ce=0.5, model.dim=64, "
-                        "model.train_backbone=true (repeatable)")
+                   help="any training option, e.g. --set sigma_d=30 --set lambda_ce=0.5 --set model.dim=64 "
+                        "--set model.train_backbone=true (repeatable)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: the toolkit targets shared CPU machines)")
     p.add_argument("--seed", type=int, default=None)
@@ -58,15 +58,23 @@ def _config(args):
 
 def run(args) -> int:
     from .._optional import require
+    from ..errors import ConfigError
 
     torch = require("torch")
+    # every option is checked before any dataset is read (--lr nan, --batch-size 0, --epochs 0 ...)
+    try:
+        config = _config(args)
+        if args.threads < 0:
+            raise ConfigError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
+    except ConfigError as e:
+        print(f"bevclassic train-retriever: error: {e}", file=sys.stderr)
+        return 2
     from ..dataset import Dataset
     from ..learned.nets import save_model
     from ..learned.train import evaluate, train
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    config = _config(args)
     train_sets = [Dataset(d) for d in args.datasets]
     val = Dataset(args.val) if args.val else None
     progress = None

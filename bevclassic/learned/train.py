@@ -20,6 +20,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from .._optional import require
+from ..config import check_options
 from ..dataset import Dataset
 from ..errors import DatasetError
 from ..grid import SearchGrid
@@ -62,6 +63,11 @@ class TrainConfig:
     augment: bool = True
     seed: int = 0
     device: str = "cpu"
+
+    def __post_init__(self):
+        # ranges by the option names' convention (lr > 0, epochs/batch_size >= 1 ...), also for a
+        # TrainConfig built in code rather than from a mapping
+        check_options(self, "TrainConfig")
 
 
 @dataclass
@@ -206,6 +212,8 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
     on_epoch : called with each epoch's history dict.
     max_steps : stop after this many optimiser steps in total (for tests).
     """
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1 (or None), got {max_steps}")
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     data = TrainingSet(dataset, config.model)
@@ -283,6 +291,8 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
     this prior beats uniform chance), loss, and ms_per_query (process time of the query
     half, the map half being shared per window).
     """
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
     lam = config.lambda_ce if config else 1.0
     sig = config.sigma_d if config else 25.0
     cfg = model.cfg
