@@ -258,6 +258,8 @@ def _check_sensors(s, *, file, line):
         _matrix(c["T_ego_cam"], 4, file=file, line=line, key=f"{k}.T_ego_cam")
 
 
+#: the largest first map whose class bits :meth:`Dataset.preflight` decodes (transient, ~7 B/px)
+PREFLIGHT_MAP_PX = 16_000_000
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOR = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
 
@@ -535,10 +537,10 @@ class Dataset:
         """Stop before localizing anything on an error that every sample would hit.
 
         Checks: at least one sample; every map's sidecar and PNG header (size, 8-bit
-        single channel); the class bits of the first map (when at most 64 Mpx) and of
-        the first query (fewer classes declared than the rasters use); every query's
-        size against ``query_resolutions_m`` (PNG headers only). Cheap: no query is
-        decoded but the first, and at most one map is held in memory.
+        single channel); the class bits of the first map (when at most
+        ``PREFLIGHT_MAP_PX``) and of the first query (fewer classes declared than the
+        rasters use); every query's size against ``query_resolutions_m`` (PNG headers
+        only). Cheap: no query is decoded but the first, and no map is kept in memory.
         """
         path = self.root / "samples.jsonl"
         if not self.samples:
@@ -547,8 +549,8 @@ class Dataset:
         for s in self.samples:
             if s.map not in self._frames:
                 frame = self.check_map(s.map, sample=s)
-                if first_map and frame.shape[0] * frame.shape[1] <= 64_000_000:
-                    self.load_map(s.map, sample=s)
+                if first_map and frame.shape[0] * frame.shape[1] <= PREFLIGHT_MAP_PX:
+                    read_bitmask_png(self.root / s.map, len(self.classes))  # decoded, checked, dropped
                 first_map = False
         first = next((s for s in self.samples if s.query is not None and (self.root / s.query).is_file()), None)
         if first is not None:
