@@ -174,8 +174,10 @@ class Sample:
                 raise DatasetError("missing required key", key=key, **where)
             if not isinstance(d[key], str) or not d[key]:
                 raise DatasetError(f"must be a non-empty string, got {d[key]!r}", key=key, **where)
-        if "query" not in d and "sensors" not in d:
-            raise DatasetError("a sample must carry 'query' or 'sensors' (or both)", key="query", **where)
+        sens = d.get("sensors")
+        if d.get("query") is None and (not isinstance(sens, Mapping) or not (sens.get("lidar") or sens.get("cameras"))):
+            raise DatasetError("a sample must carry 'query' or 'sensors' with a lidar or cameras (or both)",
+                               key="query", **where)
         window = _bounds(d["window"], key="window", **where) if d.get("window") is not None else None
         pose = Pose2D.from_dict(d["pose"], key="pose", **where) if d.get("pose") is not None else None
         query = d.get("query")
@@ -771,8 +773,8 @@ class Prediction:
         score = d.get("score", 0.0)
         time_s = d.get("time_s", 0.0)
         for k, v in (("score", score), ("time_s", time_s)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise InputError(f"must be a number, got {v!r}", key=k, **where)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise InputError(f"must be a finite number, got {v!r}", key=k, **where)
         p_2m = d.get("p_2m")
         if p_2m is not None:
             p_2m = _probability(p_2m, key="p_2m", **where)

@@ -194,6 +194,9 @@ PROBES = [
     ("id not a string", sample(0, id=5), "validate", 1, [f"{S}:1", "key 'id'", "non-empty string"]),
     ("id missing", sample(1, id=...), "validate", 1, [f"{S}:2", "key 'id'", "missing"]),
     ("no query and no sensors", sample(1, query=...), "validate", 1, [f"{S}:2", "'query' or 'sensors'"]),
+    ("query null", sample(1, query=None), "validate", 1, [f"{S}:2", "key 'query'", "'query' or 'sensors'"]),
+    ("sensors empty, no query", sample(1, query=..., sensors={}), "validate", 1, [f"{S}:2", "'query' or 'sensors'"]),
+    ("sensors a list", sample(1, sensors=[]), "validate", 1, [f"{S}:2", "key 'sensors'", "must be an object"]),
     ("pose x a string", sample(0, pose={"x": "1", "y": 2, "yaw": 0}), "validate", 1, [f"{S}:1", "key 'pose.x'"]),
     ("pose NaN", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png", '
                              b'"pose": {"x": NaN, "y": 0, "yaw": 0}}\n'), "validate", 1, [f"{S}:1", "key 'pose.x'"]),
@@ -330,3 +333,24 @@ def test_train_config_built_in_code_is_checked_too():
 
     with pytest.raises(ConfigError, match=r"TrainConfig\.batch_size: 0"):
         TrainConfig(batch_size=0)
+
+
+# --- predictions.jsonl (read by eval on resume, eval-compare and metrics) ----------------
+@pytest.mark.parametrize("lines,match", [
+    (['{"id": "a", "ok": false}', '{"id": "a", "ok": false}'], r":2, key 'id': duplicate id 'a': also on line 1"),
+    (['{"id": "a", "score": NaN}'], r":1, key 'score': must be a finite number, got nan"),
+    (['{"id": "a", "time_s": Infinity}'], r":1, key 'time_s': must be a finite number"),
+    (['{"id": "a", "pose": {"x": 1, "y": NaN, "yaw": 0}}'], r":1, key 'pose\.y'"),
+    (['{"id": "a", "cell": [1.5, 2]}'], r":1, key 'cell'"),
+    (['{"id": "a", "p_2m": 1.5}'], r":1, key 'p_2m': must be a number in \[0, 1\]"),
+    (['{"id": "a", "p_2m": NaN}'], r":1, key 'p_2m'"),
+    (['{"id": "a", "hypotheses": [{"pose": {"x": 0, "y": 0, "yaw": 0}}]}'], r":1, key 'hypotheses\[0\]\.p_2m'"),
+    (['{"id": 7}'], r":1, key 'id'"),
+    (['[]'], r":1: each line must be a JSON object"),
+    (['{"id": "a", "ok": "yes"}'], r":1, key 'ok'"),
+], ids=lambda v: v[0][:40] if isinstance(v, list) else None)
+def test_bad_prediction_lines_name_file_line_and_key(tmp_path, lines, match):
+    p = tmp_path / "predictions.jsonl"
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=match):
+        read_predictions(p)
