@@ -276,6 +276,13 @@ def png_header(path: Path) -> tuple[int, int, int, int]:
     return (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), head[24], head[25])
 
 
+def _header_allows_outside(path: Path) -> bool:
+    flag = load_json(path, what="dataset header", error=DatasetError).get("allow_outside_paths", False)
+    if not isinstance(flag, bool):
+        raise DatasetError(f"must be true or false, got {flag!r}", file=path, key="allow_outside_paths")
+    return flag
+
+
 def sample_paths(s: "Sample") -> list[tuple[str, str]]:
     """(key, path) of every file a sample names, as keyed in error messages."""
     out = [("map", s.map)]
@@ -301,7 +308,9 @@ class Dataset:
     root : path to the dataset folder.
     allow_outside : accept sample paths that are absolute or resolve (through ``..`` or a
         symlink) outside the dataset folder. Format v1 says every path is relative to the
-        dataset folder, so by default such a path is an error naming its line and key.
+        dataset folder, so by default such a path is an error naming its line and key,
+        unless dataset.json says ``"allow_outside_paths": true`` (toolkit extension: the
+        builders write it when they symlink sensor files instead of copying them).
 
     Notes
     -----
@@ -314,10 +323,10 @@ class Dataset:
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError("dataset folder not found", file=self.root)
-        self.allow_outside = allow_outside
         self._real_root = os.path.realpath(self.root)
         self._real_dirs: dict[str, str] = {}
         self.header = self._read_header()
+        self.allow_outside = allow_outside or _header_allows_outside(self.root / "dataset.json")
         self.samples: list[Sample] = []
         seen: dict[str, int] = {}
         path = self.root / "samples.jsonl"
@@ -645,13 +654,16 @@ class DatasetWriter:
     """
 
     def __init__(self, root: str | Path, *, classes: Sequence[str] = CLASSES, grid_cells: int = 10,
-                 overwrite: bool = False):
+                 overwrite: bool = False, allow_outside_paths: bool = False):
         self.root = Path(root)
         self.header = DatasetHeader(tuple(classes), int(grid_cells))
         if (self.root / "samples.jsonl").exists() and not overwrite:
             raise FileExistsError(f"{self.root} already holds a dataset; pass overwrite=True to replace it")
         self.root.mkdir(parents=True, exist_ok=True)
-        (self.root / "dataset.json").write_text(json.dumps(self.header.to_dict(), indent=2) + "\n")
+        head = self.header.to_dict()
+        if allow_outside_paths:  # e.g. sensor files symlinked into the source data, not copied
+            head["allow_outside_paths"] = True
+        (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
         self._f = open(self.root / "samples.jsonl", "w", encoding="utf-8")
         self._ids: set[str] = set()
 

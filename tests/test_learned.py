@@ -313,7 +313,7 @@ def test_train_retriever_cli_prints_the_loss_per_epoch_and_saves_a_usable_model(
     assert f"--set retriever.options.model={model}" in out
     loaded = load_model(model)
     assert loaded.cfg.cells == 4 and len(loaded.meta["history"]) == 2
-    assert main(["train-retriever", str(tmp_path / "train"), "--out", str(model), "--set", "model.dimm=3"]) == 1
+    assert main(["train-retriever", str(tmp_path / "train"), "--out", str(model), "--set", "model.dimm=3"]) == 2
     assert "unknown key 'dimm'" in capsys.readouterr().err
 
 

@@ -124,7 +124,8 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
     sweeps = av2_sweeps(logdir)
     qframe = EgoFrame.square(query_m, resolution)
     log = logdir.name
-    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
+    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite,
+                       allow_outside_paths=not copy_sensors) as w:  # symlinked sensors
         store = MapStore(w, vmap, name=log, resolution=resolution, window_m=window_m, mode="shared")
         (out / "av2.json").write_text(json.dumps({
             "generator": "bevclassic.builders.build_av2", "log": str(logdir), "map": str(maps[0]),

@@ -173,7 +173,8 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
     n_written = 0
     n_maps = 0
     cur_loc, store = None, None
-    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
+    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite,
+                       allow_outside_paths=not copy_sensors) as w:  # symlinked sensors
         (out / "nuscenes.json").write_text(json.dumps({
             "generator": "bevclassic.builders.build_nuscenes", "dataroot": str(dataroot), "version": version,
             "split": split, "scenes": names, "seed": seed, "resolution": resolution, "window_m": window_m,
