@@ -35,7 +35,7 @@ from .raster import CLASSES, BEVRaster, MapRaster, read_bitmask_png, write_bitma
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
     "DatasetWriter", "Prediction", "Hypothesis", "read_predictions", "PredictionWriter", "validate_dataset",
-    "read_jsonl",
+    "read_jsonl", "UnknownSampleError", "png_header", "sample_paths",
 ]
 
 FORMAT_NAME = "bevclassic-dataset"
@@ -299,6 +299,12 @@ def sample_paths(s: "Sample") -> list[tuple[str, str]]:
     return out
 
 
+class UnknownSampleError(DatasetError, KeyError):
+    """``dataset[sample_id]`` for an id that samples.jsonl does not hold (a KeyError too)."""
+
+    __str__ = DatasetError.__str__  # the message, not KeyError's quoted repr of it
+
+
 # --- reader ----------------------------------------------------------------------------
 class Dataset:
     """A dataset in format v1, opened lazily: rasters load on demand.
@@ -374,7 +380,8 @@ class Dataset:
         try:
             return self._by_id[sample_id]
         except KeyError:
-            raise KeyError(f"no sample with id {sample_id!r} in {self.root / 'samples.jsonl'}") from None
+            raise UnknownSampleError(f"no sample with id {sample_id!r}", file=self.root / "samples.jsonl",
+                                     key="id") from None
 
     @property
     def classes(self) -> tuple[str, ...]:
@@ -544,7 +551,8 @@ class Dataset:
                                    f"{r:g} m pixels, so each edge must be a whole multiple of {r:g} m "
                                    f"(e.g. 200 x 200 px at 0.5 m/px)", **where)
 
-    def preflight(self, *, query_resolutions_m: Sequence[float] = ()) -> None:
+    def preflight(self, samples: Sequence[Sample] | None = None, *,
+                  query_resolutions_m: Sequence[float] = ()) -> None:
         """Stop before localizing anything on an error that every sample would hit.
 
         Checks: at least one sample; every map's sidecar and PNG header (size, 8-bit
@@ -552,21 +560,23 @@ class Dataset:
         ``PREFLIGHT_MAP_PX``) and of the first query (fewer classes declared than the
         rasters use); every query's size against ``query_resolutions_m`` (PNG headers
         only). Cheap: no query is decoded but the first, and no map is kept in memory.
+        ``samples`` (default: all) are the ones about to be localized.
         """
         path = self.root / "samples.jsonl"
         if not self.samples:
             raise DatasetError("no samples: the file holds no sample line", file=path)
+        samples = self.samples if samples is None else samples
         first_map = True
-        for s in self.samples:
+        for s in samples:
             if s.map not in self._frames:
                 frame = self.check_map(s.map, sample=s)
                 if first_map and frame.shape[0] * frame.shape[1] <= PREFLIGHT_MAP_PX:
                     read_bitmask_png(self.root / s.map, len(self.classes))  # decoded, checked, dropped
                 first_map = False
-        first = next((s for s in self.samples if s.query is not None and (self.root / s.query).is_file()), None)
+        first = next((s for s in samples if s.query is not None and (self.root / s.query).is_file()), None)
         if first is not None:
             self.load_query(first)
-        for s in self.samples:
+        for s in samples:
             self.check_query_shape(s, query_resolutions_m)
 
 

@@ -181,9 +181,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ds = Dataset(dataset_dir)
-    from .registry import query_resolutions
-    ds.preflight(query_resolutions_m=query_resolutions(cfg))  # dataset-wide errors stop the run here
     samples = ds.samples[:limit] if limit is not None else list(ds.samples)
+    from .registry import query_resolutions
+    ds.preflight(samples, query_resolutions_m=query_resolutions(cfg))  # dataset-wide errors stop the run
     if limit is not None and limit < 0:
         raise ConfigError(f"limit must be >= 0, got {limit}")
     from . import __version__

@@ -238,6 +238,7 @@ PROBES = [
     ("version 2", header(version=2), "validate", 1, ["dataset.json", "key 'version'"]),
     ("dataset.json missing", lambda r: (r / "dataset.json").unlink(), "validate", 1, ["dataset.json", "not found"]),
     ("dataset folder missing", lambda r: None, "validate-missing", 1, ["dataset folder not found"]),
+    ("bev --id unknown", lambda r: None, "bev-unknown-id", 1, [S, "key 'id'", "no sample with id 'nope'"]),
 ]
 
 
@@ -249,6 +250,8 @@ def test_probe(tmp_path, capsys, mutate, command, code, fragments):
         argv = ["validate", str(root)]
     elif command == "validate-shallow":  # no raster is opened
         argv = ["validate", str(root), "--shallow"]
+    elif command == "bev-unknown-id":
+        argv = ["bev", str(root), "--id", "nope", "--out", str(tmp_path / "bev")]
     elif command == "validate-missing":
         argv = ["validate", str(tmp_path / "nope")]
     else:  # eval: a dataset-wide error must stop the run before localizing anything
@@ -358,3 +361,22 @@ def test_bad_prediction_lines_name_file_line_and_key(tmp_path, lines, match):
     p.write_text("\n".join(lines) + "\n")
     with pytest.raises(InputError, match=match):
         read_predictions(p)
+
+
+def test_validate_caps_the_errors_it_prints(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    lines = _lines(root)
+    _write_lines(root, [dict(lines[1], id=f"x{i}", window=[0, 0, 10, 10]) for i in range(60)])
+    assert main(["validate", str(root), "--max-errors", "5"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 6 and err[-1].endswith("60 error(s) in " + str(root) + " (55 more not shown; --max-errors 0 shows all)")
+
+
+def test_eval_preflight_checks_only_the_samples_it_runs(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    sample(1, query="queries/q150.png")(root)
+    image("queries/q150.png", Q150)(root)
+    assert main(["eval", str(root), "--out", str(tmp_path / "r"), "--quiet", "--no-plots"]) == 1
+    assert f"{S}:2, key 'query'" in capsys.readouterr().err
+    ds = Dataset(root)
+    ds.preflight(ds.samples[:1], query_resolutions_m=(4.0,))  # --limit 1 would not reach line 2

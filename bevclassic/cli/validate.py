@@ -15,6 +15,8 @@ def add_arguments(p):
                    help="config override as for eval, e.g. --set retriever.name=correlation")
     p.add_argument("--allow-outside-paths", action="store_true",
                    help="accept sample paths that are absolute or lead outside the dataset folder")
+    p.add_argument("--max-errors", type=int, default=50, metavar="N",
+                   help="print at most N errors, then their count (default 50; 0: all)")
 
 
 def run(args) -> int:
@@ -34,9 +36,11 @@ def run(args) -> int:
                                           allow_outside=args.allow_outside_paths,
                                           query_resolutions_m=resolutions)
     if errors:
-        for e in errors:
+        shown = errors if args.max_errors <= 0 else errors[:args.max_errors]
+        for e in shown:
             print(e, file=sys.stderr)
-        print(f"{len(errors)} error(s) in {args.dataset}", file=sys.stderr)
+        more = f" ({len(errors) - len(shown)} more not shown; --max-errors 0 shows all)" if len(shown) < len(errors) else ""
+        print(f"{len(errors)} error(s) in {args.dataset}{more}", file=sys.stderr)
         return 1
     if args.json:
         print(json.dumps(summary, indent=2))
