@@ -76,7 +76,7 @@ NAME_RULES: tuple[tuple[re.Pattern, Range | None], ...] = tuple((re.compile(p), 
      r"|^heading_steps_deg$|^scales$|^cell_m$|^sigma_d$|^lr$|^epsilon$", POSITIVE),
     (r"^(rotations|rotation_chunk|supersample|fine_factor|batch|batch_size|epochs|rings|n_azimuth|dim"
      r"|heads|cells|tiny_channels|windows_per_sample|peaks|max_candidates|candidates|hypotheses"
-     r"|final_hypotheses)$", POSITIVE_INT),
+     r"|final_hypotheses|headings_per_candidate|headings_per_peak)$", POSITIVE_INT),
     (r"(_m|_m2|_px|_deg)$|sigma|radius|weight|spacing|power|_per_m$|^lambda_", NON_NEGATIVE),
 ))
 

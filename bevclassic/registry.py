@@ -18,7 +18,7 @@ from .config import from_mapping, to_mapping
 from .errors import ConfigError
 
 __all__ = ["KINDS", "register", "get", "create", "available", "plugin_errors", "describe",
-           "load_plugins", "query_resolutions"]
+           "load_plugins", "query_resolutions", "option_ranges"]
 
 KINDS = ("segmenter", "retriever", "aligner")
 ENTRY_POINT_GROUP = "bevclassic.plugins"
@@ -128,14 +128,34 @@ def create(kind: str, name: str, options: Mapping[str, Any] | None = None) -> An
     return entry.cls(cfg)
 
 
+def option_ranges(cls: type, prefix: str = "") -> dict[str, str]:
+    """Allowed range of every numeric option of config dataclass ``cls``, by dotted key."""
+    import typing
+
+    from .config import option_range
+
+    hints = typing.get_type_hints(cls)
+    out: dict[str, str] = {}
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out.update(option_ranges(tp, f"{prefix}{f.name}."))
+            continue
+        rng = option_range(f, tp)
+        if rng is not None and any(t in str(tp) for t in ("int", "float")):
+            out[prefix + f.name] = str(rng)
+    return out
+
+
 def describe(kind: str) -> list[dict]:
-    """Name, source, summary and config fields with defaults of every stage of ``kind``."""
+    """Name, source, summary, config fields with defaults, and the allowed range of each
+    numeric option of every stage of ``kind``."""
     out = []
     for name in available(kind):
         e = _registry[kind][name]
         defaults = to_mapping(e.cls.Config())
         out.append({"kind": kind, "name": name, "source": e.source, "summary": e.summary,
-                    "config": defaults})
+                    "config": defaults, "ranges": option_ranges(e.cls.Config)})
     return out
 
 

@@ -131,3 +131,15 @@ def test_declared_range_overrides_the_name_rule():
         from_mapping(Opts, {"gain": 0})
     with pytest.raises(ConfigError, match=r"o\.gain: -1"):
         check_options(Opts(gain=-1), "o")
+
+
+def test_plugins_lists_each_options_range(capsys):
+    from bevclassic.cli import main
+    from bevclassic.registry import describe
+
+    pyramid = next(r for r in describe("retriever") if r["name"] == "pyramid")
+    assert pyramid["ranges"]["edge_sigma_m"] == "in [0, inf)" and pyramid["ranges"]["coarse_resolution"] == "in (0, inf)"
+    lidar = next(r for r in describe("segmenter") if r["name"] == "lidar")
+    assert lidar["ranges"]["bev.ground.plane_iterations"] == "in [0, inf)"
+    assert main(["plugins"]) == 0
+    assert "      min_valid_fraction = 0.02   (in [0, 1])" in capsys.readouterr().out

@@ -24,7 +24,8 @@ def run(args) -> int:
             src = "" if r["source"] == "builtin" else f"  [{r['source']}]"
             print(f"  {r['name']:<16} {r['summary']}{src}")
             for k, v in r["config"].items():
-                print(f"      {k} = {json.dumps(v)}")
+                rng = r["ranges"].get(k)
+                print(f"      {k} = {json.dumps(v)}" + (f"   ({rng})" if rng and rng != "a finite number" else ""))
     for name, err in errors.items():
         print(f"plugin {name!r} failed to load: {err}")
     return 0
