@@ -380,3 +380,19 @@ def test_eval_preflight_checks_only_the_samples_it_runs(tmp_path, capsys):
     assert f"{S}:2, key 'query'" in capsys.readouterr().err
     ds = Dataset(root)
     ds.preflight(ds.samples[:1], query_resolutions_m=(4.0,))  # --limit 1 would not reach line 2
+
+
+def test_a_missing_query_file_is_a_per_sample_error_not_a_dataset_wide_one(tmp_path, capsys):
+    """Preflight stops only what every sample would hit: one missing query becomes that
+    sample's ok:false row (re-tried on resume once restored), the others are localized."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=3, seed=2)
+    (root / "queries" / "s001.png").unlink()
+    out = tmp_path / "run"
+    assert main(["eval", str(root), "--out", str(out), "--quiet", "--no-plots", *PLANTED_SET]) == 0
+    preds = read_predictions(out / "predictions.jsonl")
+    assert sorted(preds) == ["s000", "s001", "s002"]
+    assert not preds["s001"].ok and "raster file not found" in preds["s001"].extra["reason"]
