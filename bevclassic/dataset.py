@@ -329,8 +329,11 @@ class Dataset:
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError("dataset folder not found", file=self.root)
+        self._root_str = str(self.root)
         self._real_root = os.path.realpath(self.root)
+        self._real_root_sep = self._real_root.rstrip(os.sep) + os.sep
         self._real_dirs: dict[str, str] = {}
+        self._inside: set[str] = set()  # paths found inside the folder
         self.header = self._read_header()
         self.allow_outside = allow_outside or _header_allows_outside(self.root / "dataset.json")
         self.samples: list[Sample] = []
@@ -342,8 +345,10 @@ class Dataset:
                 raise DatasetError(f"duplicate id {s.id!r}: also on line {seen[s.id]}", file=path,
                                    line=line, key="id")
             seen[s.id] = line
-            for key, rel in sample_paths(s):  # segmenters read sensor files by these paths too
-                self.resolve(rel, key=key, line=line)
+            if not self.allow_outside:  # segmenters read sensor files by these paths too
+                for key, rel in sample_paths(s):
+                    if rel not in self._inside:
+                        self._check_inside(rel, key, line)
             self.samples.append(s)
         self._by_id = {s.id: s for s in self.samples}
         self._map_cache: tuple[str, MapRaster] | None = None
@@ -394,23 +399,26 @@ class Dataset:
         that leads out of the folder through ``..`` or a symlink, is a DatasetError unless
         the dataset was opened with ``allow_outside=True``.
         """
-        path = self.root / rel
-        if self.allow_outside:
-            return path
+        if not self.allow_outside and rel not in self._inside:
+            self._check_inside(rel, key, line)
+        return self.root / rel
+
+    def _check_inside(self, rel: str, key: str, line: int | None) -> None:
+        # strings, not pathlib: this runs for every path of every sample when a dataset opens
         where = dict(file=self.root / "samples.jsonl", line=line, key=key)
         hint = "(allow it with --allow-outside-paths / Dataset(..., allow_outside=True))"
         if os.path.isabs(rel):
             raise DatasetError(f"absolute path {rel!r}: format v1 paths are relative to the dataset "
                                f"folder {hint}", **where)
-        parent = str(path.parent)
+        path = os.path.join(self._root_str, rel)
+        parent, name = os.path.split(path)
         real_parent = self._real_dirs.get(parent)
-        if real_parent is None:  # one realpath per folder, one lstat per file: cheap for 100k samples
+        if real_parent is None:  # one realpath per folder, one lstat per file
             real_parent = self._real_dirs.setdefault(parent, os.path.realpath(parent))
-        real = (os.path.realpath(path) if os.path.islink(path)
-                else os.path.normpath(os.path.join(real_parent, path.name)))
-        if real != self._real_root and not real.startswith(self._real_root.rstrip(os.sep) + os.sep):
+        real = os.path.realpath(path) if os.path.islink(path) else os.path.normpath(os.path.join(real_parent, name))
+        if real != self._real_root and not real.startswith(self._real_root_sep):
             raise DatasetError(f"path {rel!r} leads outside the dataset folder (to {real}) {hint}", **where)
-        return path
+        self._inside.add(rel)
 
     def path(self, rel: str) -> Path:
         return self.root / rel
