@@ -540,14 +540,14 @@ class Dataset:
     def check_query_shape(self, sample: Sample, resolutions_m: Sequence[float] = ()) -> None:
         """The query PNG (header only) can be block-averaged to each of ``resolutions_m``
         (what the retriever does); a missing file is left to the loader."""
-        if sample.query is None:
+        if sample.query is None or not resolutions_m:
             return
-        png = self.root / sample.query
-        if not png.is_file():
-            return
+        png = Path(os.path.join(self._root_str, sample.query))
         where = dict(file=self.root / "samples.jsonl", line=sample.line, key="query")
         try:
             w, h, depth, color = png_header(png)
+        except OSError:  # missing or unreadable: the loader says so for this sample
+            return
         except DatasetError as e:
             raise DatasetError(e.reason, **where) from None
         res = sample.query_resolution_m

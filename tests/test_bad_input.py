@@ -239,6 +239,16 @@ PROBES = [
     ("dataset.json missing", lambda r: (r / "dataset.json").unlink(), "validate", 1, ["dataset.json", "not found"]),
     ("dataset folder missing", lambda r: None, "validate-missing", 1, ["dataset folder not found"]),
     ("bev --id unknown", lambda r: None, "bev-unknown-id", 1, [S, "key 'id'", "no sample with id 'nope'"]),
+    # the query size is checked against the retriever the user picked
+    ("coarse_resolution 3 m, eval", lambda r: None, "eval --set retriever.options.coarse_resolution=3", 1,
+     [f"{S}:1", "key 'query'", "whole multiple of 3 m"]),
+    ("coarse_resolution 3 m, validate", lambda r: None, "validate --set retriever.options.coarse_resolution=3", 1,
+     [f"{S}:1", "key 'query'", "whole multiple of 3 m"]),
+    ("query 150 x 120, lidar preset", both(image("queries/s0.png", Q150), image("queries/s0_prev.png", Q150)),
+     "validate --preset lidar", 0, []),
+    ("validate --preset nope", lambda r: None, "validate --preset nope", 2, ["unknown preset 'nope'"]),
+    ("validate --set NaN", lambda r: None, "validate --set retriever.options.fine_resolution=NaN", 2,
+     ["retriever[pyramid].fine_resolution: nan is out of range"]),
 ]
 
 
@@ -254,8 +264,10 @@ def test_probe(tmp_path, capsys, mutate, command, code, fragments):
         argv = ["bev", str(root), "--id", "nope", "--out", str(tmp_path / "bev")]
     elif command == "validate-missing":
         argv = ["validate", str(tmp_path / "nope")]
+    elif command.startswith("validate "):
+        argv = ["validate", str(root), *command.split()[1:]]
     else:  # eval: a dataset-wide error must stop the run before localizing anything
-        argv = ["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots"]
+        argv = ["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots", *command.split()[1:]]
     assert main(argv) == code
     err = capsys.readouterr().err
     assert "Traceback" not in err
@@ -265,7 +277,7 @@ def test_probe(tmp_path, capsys, mutate, command, code, fragments):
         # one line per error, then the count line (validate) / one line (eval)
         assert all(ln.startswith(("bevclassic", str(tmp_path), "/")) or "error(s) in" in ln
                    for ln in err.strip().splitlines()), err
-    if command == "eval" and code:
+    if command.startswith("eval") and code:
         assert not (tmp_path / "run" / "predictions.jsonl").exists()
 
 
