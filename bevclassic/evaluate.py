@@ -350,6 +350,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     out = Path(out)
     ds = Dataset(dataset_dir)
     samples = ds.samples[:limit] if limit is not None else list(ds.samples)
+    from .registry import query_resolutions
+
+    ds.preflight(samples, query_resolutions_m=query_resolutions(cfg))  # dataset-wide errors stop the run
     segmenters = _preflight(ds, samples, cfg)
     check_run_folder(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,7 @@ from .config import from_mapping, to_mapping
 from .errors import ConfigError
 
 __all__ = ["KINDS", "register", "get", "create", "available", "plugin_errors", "describe",
-           "load_plugins"]
+           "load_plugins", "query_resolutions", "option_ranges"]
 
 KINDS = ("segmenter", "retriever", "aligner")
 ENTRY_POINT_GROUP = "bevclassic.plugins"
@@ -128,12 +128,61 @@ def create(kind: str, name: str, options: Mapping[str, Any] | None = None) -> An
     return entry.cls(cfg)
 
 
+def option_ranges(cls: type, prefix: str = "") -> dict[str, str]:
+    """Allowed range of every numeric option of config dataclass ``cls``, by dotted key."""
+    import typing
+
+    from .config import option_range
+
+    hints = typing.get_type_hints(cls)
+    out: dict[str, str] = {}
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out.update(option_ranges(tp, f"{prefix}{f.name}."))
+            continue
+        rng = option_range(f, tp)
+        if rng is not None and any(t in str(tp) for t in ("int", "float")):
+            out[prefix + f.name] = str(rng)
+    return out
+
+
 def describe(kind: str) -> list[dict]:
-    """Name, source, summary and config fields with defaults of every stage of ``kind``."""
+    """Name, source, summary, config fields with defaults, and the allowed range of each
+    numeric option of every stage of ``kind``."""
     out = []
     for name in available(kind):
         e = _registry[kind][name]
         defaults = to_mapping(e.cls.Config())
         out.append({"kind": kind, "name": name, "source": e.source, "summary": e.summary,
-                    "config": defaults})
+                    "config": defaults, "ranges": option_ranges(e.cls.Config)})
     return out
+
+
+def _resolution_values(obj) -> list[float]:
+    out = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out += _resolution_values(v)
+        elif f.name == "resolution" or f.name.endswith("_resolution"):
+            out.append(float(v))
+        elif f.name == "resolutions":
+            out += [float(r) for r in v]
+    return out
+
+
+def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
+    """Resolutions (m/px) to which a localizer config's retriever block-averages the
+    sample's query raster, so each query edge must be a whole multiple of each.
+
+    Read from the retriever's options by the naming convention of the built-in
+    retrievers (``resolution``, ``*_resolution``, ``resolutions``). Empty when the
+    query raster is not used as is (a sensor segmenter builds its own BEV).
+    """
+    seg, ret = config.get("segmenter") or {}, config.get("retriever") or {}
+    if seg.get("name", "query") != "query" or "name" not in ret:
+        return ()
+    cfg = from_mapping(get("retriever", ret["name"]).cls.Config, ret.get("options") or {},
+                       where=f"retriever[{ret['name']}]")
+    return tuple(sorted(set(_resolution_values(cfg))))

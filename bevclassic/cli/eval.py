@@ -14,7 +14,7 @@ def add_arguments(p):
                    help="preset name (see `bevclassic presets`) or a JSON config file; default: fast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set frames=4 --set aligner.name=orb "
-                        "--set retriever.options.levels=3 (repeatable; values parsed as JSON)")
+                        "--set retriever.options.coarse_rotations=72 (repeatable; values parsed as JSON)")
     p.add_argument("--workers", type=int, default=1, help="processes (one pool; default 1)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the samples on an existing Dask cluster, e.g. tcp://head:8786 (needs the "

@@ -1,0 +1,410 @@
+"""Bad input a careful user would invent, run through the CLI in-process: each probe ends
+in the right result or a one-line message naming the file, line and key, exit 1 or 2,
+never a traceback. A growing table (issue 15): add a row for every new probe.
+
+Each row: (probe id, how the hand-made dataset is broken, command, exit code, fragments
+that the message must hold). ``{root}`` in a fragment is the dataset folder.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from bevclassic.cli import main
+from bevclassic.dataset import Dataset, read_predictions
+from bevclassic.errors import DatasetError, InputError
+from test_dataset import _hand_made
+
+S = "samples.jsonl"
+
+
+# --- how to break a dataset -------------------------------------------------------------
+def _lines(root):
+    return [json.loads(t) for t in (root / S).read_text().splitlines() if t.strip()]
+
+
+def _write_lines(root, lines):
+    (root / S).write_text("".join((ln if isinstance(ln, str) else json.dumps(ln)) + "\n" for ln in lines))
+
+
+def sample(i=0, **changes):
+    """Line ``i`` of samples.jsonl with ``changes`` (a value of ... deletes the key)."""
+    def go(root):
+        lines = _lines(root)
+        for k, v in changes.items():
+            if v is ...:
+                lines[i].pop(k, None)
+            else:
+                lines[i][k] = v(root) if callable(v) else v
+        _write_lines(root, lines)
+    return go
+
+
+def raw_samples(data: bytes):
+    def go(root):
+        (root / S).write_bytes(data)
+    return go
+
+
+def header(**changes):
+    def go(root):
+        d = json.loads((root / "dataset.json").read_text())
+        d.update(changes)
+        (root / "dataset.json").write_text(json.dumps(d))
+    return go
+
+
+def sidecar(**changes):
+    def go(root):
+        p = root / "maps" / "town.json"
+        d = json.loads(p.read_text())
+        d.update(changes)
+        p.write_text(json.dumps(d))
+    return go
+
+
+def image(rel, img):
+    def go(root):
+        if img is None:
+            (root / rel).write_bytes(b"")
+        else:
+            cv2.imwrite(str(root / rel), img)
+    return go
+
+
+def symlink_out(rel):
+    """``rel`` becomes a symlink to a file outside the dataset folder."""
+    def go(root):
+        outside = root.parent / "outside.png"
+        outside.write_bytes((root / rel).read_bytes())
+        (root / rel).unlink()
+        os.symlink(outside, root / rel)
+    return go
+
+
+def outside_file(root):
+    (root.parent / "outside").mkdir(exist_ok=True)
+    cv2.imwrite(str(root.parent / "outside" / "x.png"), np.zeros((200, 200), np.uint8))
+    return "../outside/x.png"
+
+
+def both(*fs):
+    def go(root):
+        for f in fs:
+            f(root)
+    return go
+
+
+def lidar_sample(**sensors):
+    base = {"lidar": "sensors/a.bin", "lidar_format": "kitti_bin"}
+    base.update(sensors)
+
+    def go(root):
+        (root / "sensors").mkdir(exist_ok=True)
+        np.zeros((10, 4), np.float32).tofile(root / "sensors" / "a.bin")
+        sample(0, sensors=base)(root)
+    return go
+
+
+CAM = {"name": "CAM_FRONT", "image": "sensors/c.jpg", "K": np.eye(3).tolist(), "T_ego_cam": np.eye(4).tolist()}
+RGB = np.zeros((200, 200, 3), np.uint8)
+Q150 = np.zeros((120, 150), np.uint8)
+
+# --- the table ----------------------------------------------------------------------------
+PROBES = [
+    # paths outside the dataset folder (format v1: every path is relative to it)
+    ("query ../outside", sample(0, query=outside_file), "validate", 1,
+     [f"{S}:1", "key 'query'", "'../outside/x.png' leads outside the dataset folder", "--allow-outside-paths"]),
+    ("query absolute", sample(0, query=lambda r: str(r / "queries" / "s0.png")), "validate", 1,
+     [f"{S}:1", "key 'query'", "absolute path"]),
+    ("query symlink out", symlink_out("queries/s0.png"), "validate", 1,
+     [f"{S}:1", "key 'query'", "leads outside the dataset folder"]),
+    ("query ../outside, eval", sample(0, query=outside_file), "eval", 1, [f"{S}:1", "key 'query'", "outside"]),
+    ("symlink out, header allows it", both(symlink_out("queries/s0.png"), header(allow_outside_paths=True)),
+     "validate", 0, []),
+    ("allow_outside_paths 'yes'", header(allow_outside_paths="yes"), "validate", 1,
+     ["dataset.json", "key 'allow_outside_paths'"]),
+    ("map ..", sample(1, map="maps/../../ds2/maps/town.png"), "validate", 1, [f"{S}:2", "key 'map'", "outside"]),
+    ("sidecar symlink out", symlink_out("maps/town.json"), "validate", 1, [f"{S}:1", "key 'map'", "outside"]),
+    ("history query ..", sample(0, history=[{"query": "../x.png", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'history[0].query'", "outside"]),
+    ("query_valid ..", sample(0, query_valid="queries/../../v.png"), "validate", 1,
+     [f"{S}:1", "key 'query_valid'", "outside"]),
+    ("history query_valid not a string",
+     sample(0, history=[{"query": "queries/s0_prev.png", "query_valid": 3, "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'history[0].query_valid'", "path string"]),
+    ("lidar ..", lidar_sample(lidar="../a.bin"), "validate", 1, [f"{S}:1", "key 'sensors.lidar'", "outside"]),
+    ("camera image absolute", lidar_sample(cameras=[dict(CAM, image="/etc/passwd")]), "validate", 1,
+     [f"{S}:1", "key 'sensors.cameras[0].image'", "absolute"]),
+    ("camera image not a string", lidar_sample(cameras=[dict(CAM, image=7)]), "validate", 1,
+     [f"{S}:1", "key 'sensors.cameras[0].image'", "path string"]),
+    ("lidar_history not objects", lidar_sample(lidar_history=["sensors/a.bin"]), "validate", 1,
+     [f"{S}:1", "key 'sensors.lidar_history[0]'"]),
+    ("lidar_history ..", lidar_sample(lidar_history=[{"lidar": "../../b.bin", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'sensors.lidar_history[0].lidar'", "outside"]),
+    ("lidar file missing", lidar_sample(lidar="sensors/none.bin"), "validate", 1,
+     [f"{S}:1", "key 'sensors.lidar'", "sensor file not found"]),
+    # query rasters the pipeline cannot use
+    ("query 150 x 120", both(image("queries/s0.png", Q150), image("queries/s0_prev.png", Q150)), "validate", 1,
+     [f"{S}:1", "key 'query'", "150 x 120 px", "whole multiple of 4 m"]),
+    ("query 150 x 120, eval", both(image("queries/s0.png", Q150), image("queries/s0_prev.png", Q150)), "eval", 1,
+     [f"{S}:1", "key 'query'", "150 x 120 px"]),
+    ("query_resolution_m 0.3", sample(0, query_resolution_m=0.3), "validate", 1,
+     [f"{S}:1", "key 'query'", "at 0.3 m/px", "whole multiple"]),
+    ("query_resolution_m 0", sample(0, query_resolution_m=0), "validate", 1,
+     [f"{S}:1", "key 'query_resolution_m'", "positive"]),
+    ("query_resolution_m string", sample(0, query_resolution_m="0.5"), "validate", 1,
+     [f"{S}:1", "key 'query_resolution_m'", "finite number"]),
+    ("query 0-byte PNG", image("queries/s0.png", None), "validate", 1, [f"{S}:1", "key 'query'", "not a PNG file"]),
+    ("query 0-byte PNG, shallow", image("queries/s0.png", None), "validate-shallow", 0, []),
+    ("query RGB PNG", image("queries/s0.png", RGB), "validate", 1,
+     [f"{S}:1", "key 'query'", "single-channel 8-bit"]),
+    ("query 16-bit PNG", image("queries/s0.png", np.zeros((200, 200), np.uint16)), "validate", 1,
+     [f"{S}:1", "key 'query'", "single-channel 8-bit"]),
+    ("history frame missing", sample(0, history=[{"query": "queries/gone.png", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
+     "validate", 1, [f"{S}:1", "key 'history[0].query'", "not found"]),
+    ("history shape differs", image("queries/s0_prev.png", np.zeros((160, 160), np.uint8)), "validate", 1,
+     [f"{S}:1", "key 'history[0].query'", "!= query shape"]),
+    ("query sets bit 6 of 6 classes", image("queries/s0.png", np.full((200, 200), 64, np.uint8)), "validate", 1,
+     [f"{S}:1", "key 'query'", "bits above the 6 declared classes"]),
+    # maps: dataset-wide, stop eval before localizing; validate reports them once
+    ("map wrong size, eval", image("maps/town.png", np.zeros((400, 500), np.uint8)), "eval", 1,
+     ["town.png", "raster is 500 x 400 px", "need 600 x 400"]),
+    ("map wrong size, validate", image("maps/town.png", np.zeros((400, 500), np.uint8)), "validate", 1,
+     ["raster is 500 x 400 px", "used by 2 samples", "1 error(s)"]),
+    ("map 0-byte PNG, eval", image("maps/town.png", None), "eval", 1, ["town.png", "not a PNG file (0 bytes read)"]),
+    ("map RGB PNG, eval", image("maps/town.png", np.zeros((400, 600, 3), np.uint8)), "eval", 1,
+     ["town.png", "single-channel 8-bit PNG", "RGB"]),
+    ("fewer classes declared, eval", header(classes=["drivable_area", "ped_crossing", "walkway", "stop_line",
+                                                     "carpark_area"]), "eval", 1,
+     ["town.png", "sets bits above the 5 declared classes"]),
+    ("sidecar missing, eval", lambda r: (r / "maps" / "town.json").unlink(), "eval", 1,
+     [f"{S}:1", "key 'map'", "sidecar not found"]),
+    ("resolution_m negative", sidecar(resolution_m=-0.5), "validate", 1, ["town.json", "key 'resolution_m'", "positive"]),
+    ("resolution_m huge", sidecar(resolution_m=1e9), "validate", 1, ["town.json", "key 'bounds'"]),
+    ("resolution_m NaN", sidecar(resolution_m=float("nan")), "validate", 1, ["town.json", "key 'resolution_m'", "finite"]),
+    ("bounds x_max < x_min", sidecar(bounds=[1300, 2000, 1000, 2200]), "validate", 1,
+     ["town.json", "key 'bounds'", "x_max > x_min"]),
+    ("bounds 3 numbers", sidecar(bounds=[0, 0, 1]), "validate", 1, ["town.json", "key 'bounds'"]),
+    ("map is a folder", sample(0, map="maps"), "validate", 1, [f"{S}:1", "key 'map'", "not found"]),
+    # samples.jsonl lines
+    ("empty samples.jsonl", raw_samples(b""), "validate", 1, [S, "no samples"]),
+    ("empty samples.jsonl, eval", raw_samples(b"\n\n"), "eval", 1, [S, "no samples"]),
+    ("duplicate sample id", sample(1, id="s0"), "validate", 1, [f"{S}:2", "key 'id'", "duplicate id 's0': also on line 1"]),
+    ("id not a string", sample(0, id=5), "validate", 1, [f"{S}:1", "key 'id'", "non-empty string"]),
+    ("id missing", sample(1, id=...), "validate", 1, [f"{S}:2", "key 'id'", "missing"]),
+    ("no query and no sensors", sample(1, query=...), "validate", 1, [f"{S}:2", "'query' or 'sensors'"]),
+    ("query null", sample(1, query=None), "validate", 1, [f"{S}:2", "key 'query'", "'query' or 'sensors'"]),
+    ("sensors empty, no query", sample(1, query=..., sensors={}), "validate", 1, [f"{S}:2", "'query' or 'sensors'"]),
+    ("sensors a list", sample(1, sensors=[]), "validate", 1, [f"{S}:2", "key 'sensors'", "must be an object"]),
+    ("pose x a string", sample(0, pose={"x": "1", "y": 2, "yaw": 0}), "validate", 1, [f"{S}:1", "key 'pose.x'"]),
+    ("pose NaN", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png", '
+                             b'"pose": {"x": NaN, "y": 0, "yaw": 0}}\n'), "validate", 1, [f"{S}:1", "key 'pose.x'"]),
+    ("rel_pose yaw Infinity", raw_samples(
+        b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png", "history": [{"query": '
+        b'"queries/s0_prev.png", "rel_pose": {"x": 0, "y": 0, "yaw": Infinity}}]}\n'), "validate", 1,
+     [f"{S}:1", "key 'history[0].rel_pose.yaw'"]),
+    ("window NaN", sample(0, window=[1000, 2000, float("nan"), 2200]), "validate", 1, [f"{S}:1", "key 'window[2]'"]),
+    ("window outside map", sample(0, window=[0, 0, 500, 500]), "validate", 1, [f"{S}:1", "key 'window'", "not inside"]),
+    ("window upside down", sample(0, window=[1200, 2000, 1000, 2200]), "validate", 1,
+     [f"{S}:1", "key 'window'", "x_max > x_min"]),
+    ("context night 'yes'", sample(0, context={"night": "yes"}), "validate", 1, [f"{S}:1", "key 'context.night'"]),
+    ("history not a list", sample(0, history={"query": "queries/s0.png"}), "validate", 1, [f"{S}:1", "key 'history'"]),
+    ("line is a list", raw_samples(b'[1, 2]\n'), "validate", 1, [f"{S}:1", "must be a JSON object"]),
+    ("line is a string", raw_samples(b'"s0"\n'), "validate", 1, [f"{S}:1", "must be a JSON object"]),
+    ("malformed JSON line 2", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png"}\n{"id": \n'),
+     "validate", 1, [f"{S}:2", "malformed JSON"]),
+    ("not UTF-8 on line 2", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png"}\n'
+                                        b'{"id": "\xff"}\n'), "validate", 1, [f"{S}:2", "not UTF-8"]),
+    ("nested 100000 deep", raw_samples(b"[" * 100000 + b"]" * 100000 + b"\n"), "validate", 1,
+     [f"{S}:1", "nested too deeply"]),
+    ("lidar_format bogus", lidar_sample(lidar_format="las"), "validate", 1, [f"{S}:1", "key 'sensors.lidar_format'"]),
+    ("T_ego_lidar NaN", lidar_sample(T_ego_lidar=[[float("nan")] * 4] * 4), "validate", 1,
+     [f"{S}:1", "key 'sensors.T_ego_lidar'"]),
+    # the right result: what a careful editor writes is still a valid dataset
+    ("BOM", lambda r: (r / S).write_bytes(b"\xef\xbb\xbf" + (r / S).read_bytes()), "validate", 0, []),
+    ("CRLF", lambda r: (r / S).write_bytes((r / S).read_bytes().replace(b"\n", b"\r\n")), "validate", 0, []),
+    ("blank lines", lambda r: (r / S).write_bytes(b"\n" + (r / S).read_bytes().replace(b"\n", b"\n\n")), "validate", 0, []),
+    # dataset.json
+    ("classes duplicated", header(classes=["a", "a"]), "validate", 1, ["dataset.json", "key 'classes'", "distinct"]),
+    ("classes 9", header(classes=[f"c{i}" for i in range(9)]), "validate", 1, ["dataset.json", "key 'classes'", "1-8"]),
+    ("classes not strings", header(classes=[1, 2]), "validate", 1, ["dataset.json", "key 'classes'"]),
+    ("grid_cells 0", header(grid_cells=0), "validate", 1, ["dataset.json", "key 'grid_cells'"]),
+    ("grid_cells 2.5", header(grid_cells=2.5), "validate", 1, ["dataset.json", "key 'grid_cells'"]),
+    ("version 2", header(version=2), "validate", 1, ["dataset.json", "key 'version'"]),
+    ("dataset.json missing", lambda r: (r / "dataset.json").unlink(), "validate", 1, ["dataset.json", "not found"]),
+    ("dataset folder missing", lambda r: None, "validate-missing", 1, ["dataset folder not found"]),
+    ("bev --id unknown", lambda r: None, "bev-unknown-id", 1, [S, "key 'id'", "no sample with id 'nope'"]),
+    # the query size is checked against the retriever the user picked
+    ("coarse_resolution 3 m, eval", lambda r: None, "eval --set retriever.options.coarse_resolution=3", 1,
+     [f"{S}:1", "key 'query'", "whole multiple of 3 m"]),
+    ("coarse_resolution 3 m, validate", lambda r: None, "validate --set retriever.options.coarse_resolution=3", 1,
+     [f"{S}:1", "key 'query'", "whole multiple of 3 m"]),
+    ("query 150 x 120, lidar preset", both(image("queries/s0.png", Q150), image("queries/s0_prev.png", Q150)),
+     "validate --preset lidar", 0, []),
+    ("validate --preset nope", lambda r: None, "validate --preset nope", 2, ["unknown preset 'nope'"]),
+    ("validate --set NaN", lambda r: None, "validate --set retriever.options.fine_resolution=NaN", 2,
+     ["retriever[pyramid].fine_resolution: nan is out of range"]),
+]
+
+
+@pytest.mark.parametrize("mutate,command,code,fragments", [p[1:] for p in PROBES], ids=[p[0] for p in PROBES])
+def test_probe(tmp_path, capsys, mutate, command, code, fragments):
+    root = _hand_made(tmp_path / "ds")
+    mutate(root)
+    if command == "validate":
+        argv = ["validate", str(root)]
+    elif command == "validate-shallow":  # no raster is opened
+        argv = ["validate", str(root), "--shallow"]
+    elif command == "bev-unknown-id":
+        argv = ["bev", str(root), "--id", "nope", "--out", str(tmp_path / "bev")]
+    elif command == "validate-missing":
+        argv = ["validate", str(tmp_path / "nope")]
+    elif command.startswith("validate "):
+        argv = ["validate", str(root), *command.split()[1:]]
+    else:  # eval: a dataset-wide error must stop the run before localizing anything
+        argv = ["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots", *command.split()[1:]]
+    assert main(argv) == code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    for frag in fragments:
+        assert frag.format(root=root) in err, err
+    if code:
+        # one line per error, then the count line (validate) / one line (eval)
+        assert all(ln.startswith(("bevclassic", str(tmp_path), "/")) or "error(s) in" in ln
+                   for ln in err.strip().splitlines()), err
+    if command.startswith("eval") and code:
+        assert not (tmp_path / "run" / "predictions.jsonl").exists()
+
+
+def test_outside_paths_are_refused_when_loading_and_allowed_explicitly(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    sample(0, query=outside_file)(root)
+    with pytest.raises(DatasetError, match=r"samples\.jsonl:1, key 'query': path '\.\./outside/x\.png' leads outside"):
+        Dataset(root)
+    ds = Dataset(root, allow_outside=True)
+    assert ds.load_query(ds["s0"]).shape == (200, 200)
+    assert main(["validate", str(root), "--allow-outside-paths"]) == 0
+    assert "format v1, valid" in capsys.readouterr().out
+
+
+def test_map_error_is_reported_once_for_all_its_samples(tmp_path):
+    from bevclassic.dataset import validate_dataset
+
+    root = _hand_made(tmp_path / "ds")
+    sample(1, query="queries/s0.png")(root)
+    image("maps/town.png", np.zeros((400, 500), np.uint8))(root)
+    _, errors, _ = validate_dataset(root)
+    assert len(errors) == 1 and "used by 2 samples" in errors[0], errors
+
+
+def test_duplicate_prediction_ids_name_the_file_and_both_lines(tmp_path):
+    p = tmp_path / "predictions.jsonl"
+    p.write_text('{"id": "a", "ok": false}\n{"id": "b", "ok": false}\n{"id": "a", "ok": false}\n')
+    with pytest.raises(InputError, match=r"predictions\.jsonl:3, key 'id': duplicate id 'a': also on line 1"):
+        read_predictions(p)
+
+
+def test_preflight_reads_headers_not_pixels(tmp_path, monkeypatch):
+    """Dataset-wide checks decode one map and one query, not every query."""
+    import bevclassic.dataset as D
+
+    root = _hand_made(tmp_path / "ds")
+    lines = _lines(root)
+    _write_lines(root, lines + [dict(lines[1], id=f"x{i}") for i in range(20)])
+    decoded = []
+    real = D.read_bitmask_png
+    monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
+    D.Dataset(root).preflight(query_resolutions_m=(4.0,))
+    assert len(decoded) == 2, decoded
+
+
+# --- train-retriever: every option is checked before a dataset is read -------------------
+@pytest.mark.parametrize("argv,fragment", [
+    (["--lr", "-1"], "train-retriever.lr: -1.0 is out of range (allowed: in (0, inf))"),
+    (["--lr", "nan"], "train-retriever.lr: nan is out of range"),
+    (["--lr", "inf"], "train-retriever.lr: inf is out of range"),
+    (["--batch-size", "0"], "train-retriever.batch_size: 0 is out of range (allowed: in [1, inf))"),
+    (["--epochs", "0"], "train-retriever.epochs: 0 is out of range (allowed: in [1, inf))"),
+    (["--windows-per-sample", "0"], "train-retriever.windows_per_sample: 0"),
+    (["--threads", "-2"], "--threads must be >= 0"),
+    (["--set", "model.dim=0"], "train-retriever.model.dim: 0"),
+    (["--set", "sigma_d=0"], "train-retriever.sigma_d: 0.0 is out of range (allowed: in (0, inf))"),
+    (["--set", "weight_decay=-1e-4"], "train-retriever.weight_decay: -0.0001"),
+], ids=lambda v: " ".join(v) if isinstance(v, list) else None)
+def test_train_retriever_refuses_bad_options_up_front(tmp_path, capsys, argv, fragment):
+    pytest.importorskip("torch")
+    model = tmp_path / "m.pt"
+    assert main(["train-retriever", str(tmp_path / "not-read"), "--out", str(model), "--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err and "not found" not in err, err
+    assert not model.exists()
+
+
+def test_train_config_built_in_code_is_checked_too():
+    pytest.importorskip("torch")
+    from bevclassic.errors import ConfigError
+    from bevclassic.learned.train import TrainConfig
+
+    with pytest.raises(ConfigError, match=r"TrainConfig\.batch_size: 0"):
+        TrainConfig(batch_size=0)
+
+
+# --- predictions.jsonl (read by eval on resume, eval-compare and metrics) ----------------
+@pytest.mark.parametrize("lines,match", [
+    (['{"id": "a", "ok": false}', '{"id": "a", "ok": false}'], r":2, key 'id': duplicate id 'a': also on line 1"),
+    (['{"id": "a", "score": NaN}'], r":1, key 'score': must be a finite number, got nan"),
+    (['{"id": "a", "time_s": Infinity}'], r":1, key 'time_s': must be a finite number"),
+    (['{"id": "a", "pose": {"x": 1, "y": NaN, "yaw": 0}}'], r":1, key 'pose\.y'"),
+    (['{"id": "a", "cell": [1.5, 2]}'], r":1, key 'cell'"),
+    (['{"id": "a", "p_2m": 1.5}'], r":1, key 'p_2m': must be a number in \[0, 1\]"),
+    (['{"id": "a", "p_2m": NaN}'], r":1, key 'p_2m'"),
+    (['{"id": "a", "hypotheses": [{"pose": {"x": 0, "y": 0, "yaw": 0}}]}'], r":1, key 'hypotheses\[0\]\.p_2m'"),
+    (['{"id": 7}'], r":1, key 'id'"),
+    (['[]'], r":1: each line must be a JSON object"),
+    (['{"id": "a", "ok": "yes"}'], r":1, key 'ok'"),
+], ids=lambda v: v[0][:40] if isinstance(v, list) else None)
+def test_bad_prediction_lines_name_file_line_and_key(tmp_path, lines, match):
+    p = tmp_path / "predictions.jsonl"
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match=match):
+        read_predictions(p)
+
+
+def test_validate_caps_the_errors_it_prints(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    lines = _lines(root)
+    _write_lines(root, [dict(lines[1], id=f"x{i}", window=[0, 0, 10, 10]) for i in range(60)])
+    assert main(["validate", str(root), "--max-errors", "5"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 6 and err[-1].endswith("60 error(s) in " + str(root) + " (55 more not shown; --max-errors 0 shows all)")
+
+
+def test_eval_preflight_checks_only_the_samples_it_runs(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    sample(1, query="queries/q150.png")(root)
+    image("queries/q150.png", Q150)(root)
+    assert main(["eval", str(root), "--out", str(tmp_path / "r"), "--quiet", "--no-plots"]) == 1
+    assert f"{S}:2, key 'query'" in capsys.readouterr().err
+    ds = Dataset(root)
+    ds.preflight(ds.samples[:1], query_resolutions_m=(4.0,))  # --limit 1 would not reach line 2
+
+
+def test_a_missing_query_file_is_a_per_sample_error_not_a_dataset_wide_one(tmp_path, capsys):
+    """Preflight stops only what every sample would hit: one missing query becomes that
+    sample's ok:false row (re-tried on resume once restored), the others are localized."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=3, seed=2)
+    (root / "queries" / "s001.png").unlink()
+    out = tmp_path / "run"
+    assert main(["eval", str(root), "--out", str(out), "--quiet", "--no-plots", *PLANTED_SET]) == 0
+    preds = read_predictions(out / "predictions.jsonl")
+    assert sorted(preds) == ["s000", "s001", "s002"]
+    assert not preds["s001"].ok and "raster file not found" in preds["s001"].extra["reason"]
