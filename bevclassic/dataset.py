@@ -40,7 +40,7 @@ __all__ = [
 
 FORMAT_NAME = "bevclassic-dataset"
 FORMAT_VERSION = 1
-LIDAR_FORMATS = ("nuscenes_bin", "kitti_bin", "npy", "pcd", "ply", "npz", "feather")
+from .lidar.io import LIDAR_FORMATS  # noqa: E402 - one list, owned by the readers
 
 
 # --- small parsing helpers -----------------------------------------------------------

@@ -7,12 +7,16 @@ Formats (``sensors.lidar_format``):
 * ``npy``: an (N, >=3) array: x, y, z[, intensity[, ring]].
 * ``npz``: arrays ``xyz`` (N, 3) with optional ``intensity`` and ``laser_number`` / ``ring``
   (the Argoverse 2 derived files), or a single (N, >=3) array ``points``.
-* ``pcd`` / ``ply``: read with open3d (optional extra ``lidar``).
+* ``pcd`` / ``ply``: read with open3d's tensor reader (optional extra ``lidar``), which keeps
+  every field: ``intensity`` (or ``reflectance``) and ``ring`` (or ``laser_number``) are
+  used, an ``rgb`` colour is not intensity. The header is checked against the data first
+  (points declared vs present, SIZE/TYPE/COUNT vs record length).
 * ``feather``: an Argoverse 2 sweep (columns x, y, z, intensity, laser_number),
   read with pyarrow (optional extra ``av2``).
 
 Bad input (missing file, empty cloud, a file whose size is not a whole number of
-records, a cloud of NaNs) raises :class:`~bevclassic.errors.InputError` naming the file.
+records, a ``.bin`` whose values do not fit its format, e.g. nuScenes records read as KITTI,
+a truncated ``.pcd``/``.ply``, a cloud of NaNs) raises :class:`~bevclassic.errors.InputError` naming the file.
 """
 from __future__ import annotations
 
@@ -30,6 +34,12 @@ LIDAR_FORMATS = ("nuscenes_bin", "kitti_bin", "npy", "npz", "pcd", "ply", "feath
 #: fewer finite points than this cannot support a ground estimate: an error, not a result
 MIN_POINTS = 50
 _RECORD_FLOATS = {"nuscenes_bin": 5, "kitti_bin": 4}
+# value ranges a real sweep stays within (.bin records carry no header, so a wrong layout is
+# seen only in its values): ranges of automotive lidars are < 300 m, intensities 0-1 (KITTI),
+# 0-255 (nuScenes, AV2) or 16-bit (Ouster), lasers < 128
+_MAX_COORD_M = 500.0
+_MAX_INTENSITY = 65535.0
+_MAX_RING = 127
 
 
 @dataclass(frozen=True, eq=False)
@@ -231,8 +241,43 @@ def _read_bin(path: Path, fmt: str):
     if size % (4 * k):
         raise InputError(f"file size {size} bytes is not a multiple of the {fmt} record size "
                          f"({k} x float32 = {4 * k} bytes); wrong --format?", file=path)
-    arr = np.fromfile(path, dtype="<f4").reshape(-1, k)
+    flat = np.fromfile(path, dtype="<f4")
+    arr = flat.reshape(-1, k)
+    problem = _bin_layout_problem(arr, fmt)
+    if problem:
+        # a file of 16- and 20-byte records alike (nuScenes read as KITTI or back) is told
+        # apart only by its values: say which layout they fit
+        other = "kitti_bin" if fmt == "nuscenes_bin" else "nuscenes_bin"
+        k2 = _RECORD_FLOATS[other]
+        hint = "wrong --format?"
+        if flat.size % k2 == 0 and not _bin_layout_problem(flat.reshape(-1, k2), other):
+            hint = f"the records fit {other} ({k2} x float32): likely --format {other}"
+        raise InputError(f"does not look like {fmt} ({k} x float32 records x, y, z, intensity"
+                         f"{', ring' if k == 5 else ''}): {problem}; {hint}", file=path, key="lidar_format")
     return _columns(arr, path)
+
+
+def _bin_layout_problem(arr: np.ndarray, fmt: str) -> str | None:
+    """Why the records ``arr`` cannot be ``fmt`` (values out of any sensor's range), or None."""
+    rows = arr[np.all(np.isfinite(arr), axis=1)]
+    if len(rows) == 0:
+        return None  # all NaN: the finite-point check reports it
+    far = np.abs(rows[:, :3]).max(axis=1) > _MAX_COORD_M
+    if far.mean() > 0.01:
+        return (f"{int(far.sum())} of {len(rows)} points lie more than {_MAX_COORD_M:g} m from the "
+                f"sensor")
+    inten = rows[:, 3]
+    bad = (inten < 0) | (inten > _MAX_INTENSITY)
+    if bad.any():
+        return (f"{int(bad.sum())} of {len(rows)} intensities are outside 0..{_MAX_INTENSITY:g} "
+                f"(e.g. {float(inten[bad][0]):g})")
+    if fmt == "nuscenes_bin":
+        ring = rows[:, 4]
+        bad = (ring != np.round(ring)) | (ring < 0) | (ring > _MAX_RING)
+        if bad.any():
+            return (f"{int(bad.sum())} of {len(rows)} ring numbers are not whole numbers in "
+                    f"0..{_MAX_RING} (e.g. {float(ring[bad][0]):g})")
+    return None
 
 
 def _read_npy(path: Path, fmt: str):
@@ -262,16 +307,179 @@ def _read_npz(path: Path, fmt: str):
 
 
 def _read_open3d(path: Path, fmt: str):
+    # open3d reads whatever a header promises (a .pcd saying 2000 points with 500 in it
+    # comes back as 2000, the rest at the origin), so the header is checked against the
+    # data first; the tensor reader keeps every field (the legacy one drops intensity)
+    n = _pcd_points(path) if fmt == "pcd" else _ply_points(path)
     o3d = require("open3d")
-    pcd = o3d.io.read_point_cloud(str(path), format=fmt)
-    xyz = np.asarray(pcd.points)
-    if len(xyz) == 0:
-        raise InputError(f"the point cloud is empty (or not a readable .{fmt})", file=path)
-    inten = None
-    if pcd.has_colors():
-        # open3d maps a scalar intensity field onto grey colours; keep it as intensity
-        inten = np.asarray(pcd.colors)[:, 0] * 255.0
-    return xyz, inten, None
+    cloud = o3d.t.io.read_point_cloud(str(path), format=fmt)
+    fields = {name: cloud.point[name].numpy() for name in cloud.point}
+    xyz = fields.get("positions", np.zeros((0, 3)))
+    if len(xyz) != n:
+        raise InputError(f"open3d read {len(xyz)} points where the header declares {n}", file=path)
+    inten = next((fields[k] for k in _INTENSITY_FIELDS if k in fields), None)
+    ring = next((fields[k] for k in _RING_FIELDS if k in fields), None)
+    # an rgb/colors field is colour, not return intensity: it is not used
+    return xyz, inten, ring
+
+
+#: field names read as intensity / laser index from .pcd and .ply, first match wins
+_INTENSITY_FIELDS = ("intensity", "reflectance")
+_RING_FIELDS = ("ring", "laser_number")
+_PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
+_HEADER_MAX_BYTES = 1 << 16
+
+
+def _header_lines(path: Path, last: bytes) -> tuple[list[tuple[int, str]], int]:
+    """Numbered header lines up to and including the one starting with ``last``, and the
+    byte offset where the data begins."""
+    with open(path, "rb") as f:
+        head = f.read(_HEADER_MAX_BYTES)
+    lines, offset = [], 0
+    for number, raw in enumerate(head.split(b"\n")[:-1], start=1):
+        offset += len(raw) + 1
+        text = raw.decode("ascii", errors="replace").strip()
+        lines.append((number, text))
+        if raw.lstrip().lower().startswith(last):
+            return lines, offset
+    raise InputError(f"no '{last.decode()}' line in the first {_HEADER_MAX_BYTES} bytes: not a valid "
+                     f"header", file=path)
+
+
+def _pcd_points(path: Path) -> int:
+    """Points of a .pcd file after checking its header against its data (ascii, binary,
+    binary_compressed); raises InputError naming the field that disagrees."""
+    lines, offset = _header_lines(path, b"data")
+    head: dict[str, tuple[int, list[str]]] = {}
+    for number, text in lines:
+        if text and not text.startswith("#"):
+            key, *vals = text.split()
+            head[key.upper()] = (number, vals)
+
+    def field(key: str, default=None) -> tuple[int, list[str]]:
+        if key not in head:
+            if default is None:
+                raise InputError("missing from the .pcd header", file=path, key=key)
+            return 0, default
+        return head[key]
+
+    line, names = field("FIELDS")
+    for key in ("SIZE", "TYPE", "COUNT"):
+        ln, vals = field(key, ["1"] * len(names) if key == "COUNT" else None)
+        if len(vals) != len(names):
+            raise InputError(f"{len(vals)} entries for {len(names)} FIELDS", file=path, line=ln, key=key)
+    try:
+        sizes = [int(v) for v in field("SIZE")[1]]
+        counts = [int(v) for v in field("COUNT", ["1"] * len(names))[1]]
+        ln, vals = field("POINTS")
+        n = int(vals[0])
+        ln_w, w = field("WIDTH")
+        ln_h, h = field("HEIGHT", ["1"])
+        width, height = int(w[0]), int(h[0])
+    except (ValueError, IndexError):
+        raise InputError("SIZE, COUNT, WIDTH, HEIGHT and POINTS must be whole numbers", file=path) from None
+    for name, size, typ in zip(names, sizes, field("TYPE")[1]):
+        if size not in _PCD_SIZES.get(typ.upper(), ()):
+            raise InputError(f"field {name!r} has TYPE {typ} with SIZE {size}", file=path,
+                             line=field("TYPE")[0], key="TYPE")
+    if n < 0 or n != width * height:
+        raise InputError(f"POINTS {n} is not WIDTH x HEIGHT = {width} x {height}", file=path,
+                         line=ln, key="POINTS")
+    missing = [c for c in "xyz" if c not in names]
+    if missing:
+        raise InputError(f"no {missing} in FIELDS {names}", file=path, line=line, key="FIELDS")
+    data_line, data = field("DATA")
+    kind = data[0].lower() if data else ""
+    record = sum(s * c for s, c in zip(sizes, counts))
+    size = path.stat().st_size - offset
+    if kind == "ascii":
+        per_row = sum(counts)
+        rows = 0
+        with open(path, "rb") as f:
+            f.seek(offset)
+            for number, raw in enumerate(f, start=data_line + 1):
+                tokens = raw.split()
+                if not tokens:
+                    continue
+                if len(tokens) != per_row:
+                    raise InputError(f"{len(tokens)} values where FIELDS x COUNT gives {per_row}",
+                                     file=path, line=number, key="DATA")
+                rows += 1
+        got = f"{rows} rows"
+    elif kind == "binary":
+        # a few trailing bytes (a newline) are harmless; a missing or an extra record is not
+        rows, got = size // record, f"{size} bytes ({size // record} records)"
+    elif kind == "binary_compressed":
+        with open(path, "rb") as f:
+            f.seek(offset)
+            sizes_le = np.frombuffer(f.read(8), "<u4")
+        if len(sizes_le) < 2 or size < 8 + int(sizes_le[0]):
+            raise InputError(f"compressed data is cut short ({size} bytes)", file=path, key="DATA")
+        rows, got = int(sizes_le[1]) // record, f"{int(sizes_le[1])} uncompressed bytes"
+    else:
+        raise InputError(f"must be ascii, binary or binary_compressed, got {' '.join(data)!r}",
+                         file=path, line=data_line, key="DATA")
+    if rows != n:
+        raise InputError(f"the header declares {n} points ({record} bytes each), the {kind} data holds "
+                         f"{got}: truncated or corrupt file", file=path, line=ln, key="POINTS")
+    return n
+
+
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+              "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+              "double": 8, "float64": 8}
+
+
+def _ply_points(path: Path) -> int:
+    """Vertices of a .ply file after checking its header against its data."""
+    lines, offset = _header_lines(path, b"end_header")
+    if not lines or lines[0][1] != "ply":
+        raise InputError("not a PLY file (no 'ply' first line)", file=path, line=1)
+    kind, elements = None, []  # elements: [name, count, line, [property sizes, None for lists]]
+    for number, text in lines[1:]:
+        words = text.split()
+        if not words:
+            continue
+        try:
+            if words[0] == "format":
+                kind = words[1]
+            elif words[0] == "element":
+                elements.append([words[1], int(words[2]), number, []])
+            elif words[0] == "property" and elements:
+                props = elements[-1][3]
+                props.append(None if words[1] == "list" else (words[-1], _PLY_SIZES[words[1]]))
+        except (IndexError, ValueError, KeyError):
+            raise InputError(f"cannot parse header line {text!r}", file=path, line=number) from None
+    if kind not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"unknown PLY format {kind!r}", file=path, key="format")
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise InputError("no 'element vertex' in the header", file=path)
+    v = names.index("vertex")
+    _, n, line, props = elements[v]
+    missing = [c for c in "xyz" if c not in [p[0] for p in props if p]]
+    if missing:
+        raise InputError(f"vertex has no {missing} property", file=path, line=line, key="element vertex")
+    before = elements[:v + 1]
+    if any(p is None for e in before for p in e[3]):
+        return n  # a list property before the vertices: sizes vary, nothing to check against
+    size = path.stat().st_size - offset
+    if kind == "ascii":
+        rows = 0
+        with open(path, "rb") as f:
+            f.seek(offset)
+            rows = sum(1 for raw in f if raw.strip())
+        need = sum(e[1] for e in before)
+        short = rows < need
+        got = f"{rows} data rows where the elements up to vertex need {need}"
+    else:
+        need = sum(e[1] * sum(p[1] for p in e[3]) for e in before)
+        short = size < need
+        got = f"{size} bytes of data where the elements up to vertex need {need}"
+    if short:
+        raise InputError(f"the header declares {n} vertices, {got}: truncated or corrupt file",
+                         file=path, line=line, key="element vertex")
+    return n
 
 
 def _read_feather(path: Path, fmt: str):
