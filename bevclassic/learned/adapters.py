@@ -14,6 +14,7 @@ subclass with a ``Config`` in a plugin (see ``README.md`` beside this file).
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -115,50 +116,52 @@ def grey_image(layers: np.ndarray, classes: Sequence[str], valid: np.ndarray | N
     return out
 
 
-def _rigid_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Least-squares rotation + translation (3x3) with dst = R src + t (Kabsch in 2D)."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    h = a.T @ b
-    ang = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
-    c, s = math.cos(ang), math.sin(ang)
-    rot = np.array([[c, -s], [s, c]])
-    t = md - rot @ ms
-    return np.array([[c, -s, t[0]], [s, c, t[1]], [0.0, 0.0, 1.0]])
-
-
 def ransac_rigid(src: np.ndarray, dst: np.ndarray, *, threshold: float, iterations: int = 500,
-                 rng: np.random.Generator | None = None) -> tuple[np.ndarray | None, np.ndarray]:
-    """RANSAC rigid 2D fit ``dst ~ R src + t`` from (N, 2) correspondences.
+                 rng: np.random.Generator | int | None = None, similarity: bool = False,
+                 stop_probability: float = 0.999) -> tuple[np.ndarray | None, np.ndarray]:
+    """RANSAC rigid 2D fit ``dst ~ R src + t`` (or ``s R src + t``) from (N, 2) correspondences.
 
-    Two-point minimal samples, inliers within ``threshold`` (same unit as the points),
-    refit on the largest inlier set.
+    scikit-image's :func:`~skimage.measure.ransac` with a
+    :class:`~skimage.transform.EuclideanTransform` (``similarity``: a
+    :class:`~skimage.transform.SimilarityTransform`, the model of
+    ``cv2.estimateAffinePartial2D``): two-point minimal samples, inliers within
+    ``threshold`` (same unit as the points), the model refitted on the largest inlier
+    set and the inliers taken again from the refitted model.
+
+    Parameters
+    ----------
+    src, dst : (N, 2) arrays
+    threshold : inlier distance.
+    iterations : most minimal samples drawn.
+    rng : random generator or seed (default seed 0: the same answer on every call).
+    similarity : fit a scale too.
+    stop_probability : stop early once a sample free of outliers has been drawn with this
+        probability (OpenCV's ``confidence``; 1 = always draw ``iterations`` samples). On
+        synthetic fits (``eval/results/ransac.md``) 0.999 gives the poses and inliers of all
+        500 iterations at 2-8x less CPU.
 
     Returns
     -------
-    transform : (3, 3) ndarray or None when fewer than 2 points
+    transform : (3, 3) ndarray, or None when fewer than 2 points or no model was found
     inliers : (N,) bool
     """
-    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    from skimage.measure import ransac
+    from skimage.transform import EuclideanTransform, SimilarityTransform
+
+    src, dst = np.asarray(src, float).reshape(-1, 2), np.asarray(dst, float).reshape(-1, 2)
     n = len(src)
     if n < 2:
         return None, np.zeros(n, bool)
-    rng = rng or np.random.default_rng(0)
-    best = np.zeros(n, bool)
-    for _ in range(iterations):
-        i, j = rng.choice(n, 2, replace=False)
-        if np.linalg.norm(src[i] - src[j]) < 1e-9:
-            continue
-        m = _rigid_fit(src[[i, j]], dst[[i, j]])
-        err = np.linalg.norm(src @ m[:2, :2].T + m[:2, 2] - dst, axis=1)
-        inl = err <= threshold
-        if inl.sum() > best.sum():
-            best = inl
-    if best.sum() < 2:
-        return None, best
-    m = _rigid_fit(src[best], dst[best])
-    err = np.linalg.norm(src @ m[:2, :2].T + m[:2, 2] - dst, axis=1)
-    return m, err <= threshold
+    with warnings.catch_warnings():
+        # no model is an answer here (None), not something to warn about
+        warnings.filterwarnings("ignore", message="No inliers found", category=UserWarning)
+        model, _ = ransac((src, dst), SimilarityTransform if similarity else EuclideanTransform,
+                          min_samples=2, residual_threshold=threshold, max_trials=iterations,
+                          stop_probability=stop_probability, rng=0 if rng is None else rng)
+    if model is None:
+        return None, np.zeros(n, bool)
+    inliers = model.residuals(src, dst) <= threshold
+    return np.asarray(model.params, float), inliers
 
 
 class LearnedMatcherAligner:
