@@ -1,7 +1,8 @@
 """Temporal accumulation: several sweeps merged into the current ego frame.
 
 The paper accumulates 2/4/8 frames; each earlier sweep is moved into the ego frame
-of *now* with its relative pose (odometry). The merged cloud remembers which sweep
+of *now* with its relative pose (odometry), or, where there is none, with the pose ICP
+finds for it (:mod:`.icp`). The merged cloud remembers which sweep
 each point came from and where that sweep's sensor was, so the BEV front end can
 ray-cast every sweep from its own origin (free space of an earlier sweep is free
 space now).
@@ -43,7 +44,11 @@ def accumulate(clouds_with_rel_poses: Iterable[tuple[PointCloud, object]]) -> Po
     clouds_with_rel_poses : iterable of (PointCloud, rel_pose)
         Each cloud in *its own* ego frame, with the pose of that ego frame in the
         current ego frame (``Pose2D`` or a 4x4 matrix; identity for the current
-        sweep). Order is free; list the current sweep first by convention.
+        sweep). Order is free; list the current sweep first by convention. A
+        ``rel_pose`` of None (no odometry) is found by ICP
+        (:func:`bevclassic.lidar.icp.place_sweeps`, optional extra ``lidar``): then the
+        current sweep must come first and the earlier ones newest first, and a sweep
+        ICP cannot place is left out.
 
     Returns
     -------
@@ -56,6 +61,10 @@ def accumulate(clouds_with_rel_poses: Iterable[tuple[PointCloud, object]]) -> Po
     items = list(clouds_with_rel_poses)
     if not items:
         raise ValueError("accumulate needs at least one sweep")
+    if any(rel is None for _, rel in items[1:]):
+        from .icp import place_sweeps
+
+        items, _ = place_sweeps(items)
     parts, origins, poses = [], [], []
     for k, (cloud, rel) in enumerate(items):
         m = relative_matrix(rel)

@@ -4,7 +4,7 @@ Reads ``sensors.lidar`` (format ``sensors.lidar_format``, moved into the ego fra
 ``sensors.T_ego_lidar``) and, when present, the toolkit extension
 ``sensors.lidar_history``: earlier sweeps ``[{lidar, lidar_format, T_ego_lidar,
 rel_pose}]`` (``rel_pose`` = that sweep's ego frame in the current one, as
-``history[].rel_pose``), which are accumulated into the current ego frame before the
+``history[].rel_pose``; without it the sweep is placed by ICP, extra ``lidar``), which are accumulated into the current ego frame before the
 BEV is built (the paper's multi-frame input). The front end is
 :func:`bevclassic.lidar.lidar_bev`; its options are ``bev.*``.
 """
@@ -36,7 +36,7 @@ def _matrix(value, key: str, file) -> np.ndarray:
     return m
 
 
-def load_sweeps(sensors: dict, root=None, *, max_history: int = 8) -> list[tuple[PointCloud, Pose2D]]:
+def load_sweeps(sensors: dict, root=None, *, max_history: int = 8) -> list[tuple[PointCloud, Pose2D | None]]:
     """The current sweep and up to ``max_history`` earlier ones, each with its relative pose.
 
     Parameters
@@ -48,8 +48,8 @@ def load_sweeps(sensors: dict, root=None, *, max_history: int = 8) -> list[tuple
 
     Returns
     -------
-    list of (PointCloud in its own ego frame, Pose2D relative to the current ego frame),
-    current sweep first.
+    list of (PointCloud in its own ego frame, Pose2D relative to the current ego frame or
+    None where the entry has no ``rel_pose``), current sweep first, then newest first.
     """
     root = Path(root) if root is not None else Path(".")
     if not isinstance(sensors, dict) or not isinstance(sensors.get("lidar"), str):
@@ -70,9 +70,8 @@ def load_sweeps(sensors: dict, root=None, *, max_history: int = 8) -> list[tuple
         key = f"sensors.lidar_history[{j}]"
         if not isinstance(rec, dict) or not isinstance(rec.get("lidar"), str):
             raise InputError("must be an object with a 'lidar' path", key=key)
-        if "rel_pose" not in rec:
-            raise InputError("missing required key", key=f"{key}.rel_pose")
-        rel = Pose2D.from_dict(rec["rel_pose"], key=f"{key}.rel_pose")
+        # no rel_pose (no odometry): accumulate places the sweep by ICP
+        rel = Pose2D.from_dict(rec["rel_pose"], key=f"{key}.rel_pose") if "rel_pose" in rec else None
         out.append((one(rec, key), rel))
     return out
 
