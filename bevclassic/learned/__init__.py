@@ -5,8 +5,9 @@
 - :class:`~bevclassic.learned.adapters.TorchSegmenterAdapter`: any ``nn.Module`` that maps
   sensor tensors to BEV class logits, as a :class:`~bevclassic.stages.Segmenter`;
 - :class:`~bevclassic.learned.adapters.LearnedMatcherAligner`: any matcher that returns
-  point correspondences (e.g. kornia's LoFTR with local weights), followed by the same
-  RANSAC rigid fit as the classical feature aligners, as an :class:`~bevclassic.stages.Aligner`.
+  point correspondences (e.g. kornia's LoFTR with local weights), followed by a RANSAC
+  rigid fit (:func:`~bevclassic.learned.adapters.ransac_rigid`, scikit-image), as an
+  :class:`~bevclassic.stages.Aligner`.
 
 Importing this package is cheap: torch loads only when a learned stage is built
 (``pip install 'bevclassic[learned]'``). How to write a plugin: ``README.md`` beside
