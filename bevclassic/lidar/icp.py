@@ -3,16 +3,20 @@
 A sample's ``sensors.lidar_history`` entry without ``rel_pose`` (no odometry) is placed by
 point-to-plane ICP (open3d ``registration_icp``, optional extra ``lidar``) against the
 sweeps already placed, newest first, like a scan-to-local-map odometry (kiss-icp): the
-first earlier sweep starts from a few guesses straight behind (the best overlap wins),
-every further one at a constant-velocity guess from the step before it. Coarse to fine: the correspondence distance shrinks over
-``max_distances_m`` on clouds thinned to ``voxel_m``. The 6-DoF result is reduced to the
-planar pose (x, y, yaw) the accumulation uses.
+first earlier sweep starts from a few guesses straight behind (the best overlap after the
+coarsest round goes on), every further one from a constant-velocity guess. Coarse to
+fine: the correspondence distance shrinks over ``max_distances_m`` on clouds thinned to
+``voxel_m``. The 6-DoF result is reduced to the planar pose (x, y, yaw) the accumulation
+uses.
 
-Where odometry is given it is kept (``place_sweeps(refine=True)`` would start ICP from it
-instead); the measured comparison is ``eval/results/icp.md``.
+Where odometry is given it is kept. On simulated drives (``eval/results/icp.md``) ICP
+started from the odometry places sweeps 4-5x closer to the truth than the odometry, but
+localization is no better for it (retrieval limits it, not 0.1 m of drift), while each
+registration costs ~0.2 s and needs open3d; ``place_sweeps(refine=True)`` does it on request.
 
-A registration that finds too little overlap (``min_fitness``) or a step longer than
-``max_step_m`` away from its starting guess is a failed value with a reason; the segmenter leaves that sweep out.
+A registration with too little overlap (``min_fitness``) or that ends more than
+``max_step_m`` from its starting guess is a failed value with a reason; the sweep is then
+left out of the accumulation.
 """
 from __future__ import annotations
 
