@@ -8,7 +8,7 @@ from bevclassic.errors import ConfigError
 from bevclassic.geometry import EgoFrame
 from bevclassic.raster import CLASSES, BEVRaster, render_query
 from bevclassic.registry import create
-from bevclassic.segmentation.fusion import ClassEvidence, context_name, fuse_evidence, likelihood_ratios
+from bevclassic.fusion import ClassEvidence, context_name, fuse_evidence, likelihood_ratios
 from bevclassic.stages import SensorInput
 from conftest import real_data
 
@@ -261,3 +261,34 @@ def test_capped_mask_of_the_wrong_shape_is_rejected():
     with pytest.raises(ValueError, match="capped has shape"):
         fuse_evidence({"lidar": lidar, "camera": camera}, tables, capped=lidar.valid[0],
                       caps={"camera": {"drivable_area": 1.0}})
+
+
+def test_occupancy_uses_the_lidar_history_the_lidar_bev_used(tmp_path):
+    # the segmenter read the point cloud twice: the lidar BEV from the sweep and its
+    # sensors.lidar_history, the occupancy that masks the IPM from the current sweep alone.
+    # A pole seen only by the earlier sweep must be occupied in the current frame.
+    from bevclassic.geometry import Pose2D
+    from bevclassic.lidar import PointCloud, write_sensor_files
+
+    g = np.mgrid[-20:20:0.5, -20:20:0.5].reshape(2, -1).T
+    ground = np.c_[g, np.zeros(len(g))]
+
+    def cloud(extra=np.zeros((0, 3))):
+        xyz = np.r_[ground, extra].astype(np.float32)
+        return PointCloud(xyz, np.full(len(xyz), 10.0, np.float32))
+
+    pole = np.c_[np.full(8, 12.0), np.full(8, 6.0), np.linspace(0.5, 2.0, 8)]  # earlier ego frame
+    rel = Pose2D(-5.0, 0.0, 0.0)  # the earlier ego frame, 5 m behind: the pole is at (7, 6) now
+    sensors = write_sensor_files(tmp_path, "s", cloud(), history=[(cloud(pole), rel)])
+    seg = create("segmenter", "fusion")
+    out = seg.run(SensorInput(sensors, {}, tmp_path))
+    r, c = seg.frame.rowcol(np.array([[7.0, 6.0]]))[0]
+    assert out.occupancy.occupied[r, c]
+    none = create("segmenter", "fusion", {"lidar": {"max_history": 0}}).run(SensorInput(sensors, {}, tmp_path))
+    assert not none.occupancy.occupied[r, c] and none.occupancy.occupied.sum() == 0
+
+
+def test_unknown_lidar_options_are_rejected_at_config_time():
+    # the lidar options were a free dict checked at the first sample; now a typed config
+    with pytest.raises(ConfigError, match="max_histry"):
+        create("segmenter", "fusion", {"lidar": {"max_histry": 2}})

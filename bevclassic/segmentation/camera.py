@@ -74,11 +74,21 @@ class CameraSegmenter:
         seed : (H, W) bool on the query canvas, optional; known road for the colour model.
         classes : output class order; classes the camera has no evidence for stay empty.
         """
+        return self.run_images(self.read(inputs), occupied=occupied, obstacle_height=obstacle_height,
+                               obstacle_bottom=obstacle_bottom, seed=seed, classes=classes)
+
+    def read(self, inputs: SensorInput) -> list:
+        """The sample's cameras and images: [(Camera, (h, w, 3) uint8 RGB)]."""
         sensors = inputs.sensors or {}
         if not sensors.get("cameras"):
             raise InputError("the 'camera' segmenter needs a sample with sensors.cameras", key="sensors.cameras")
         root = Path(inputs.root) if inputs.root is not None else None
-        pairs = cameras_from_sensors(sensors, root)
+        return cameras_from_sensors(sensors, root)
+
+    def run_images(self, pairs: list, *, occupied: np.ndarray | None = None,
+                   obstacle_height: np.ndarray | None = None, obstacle_bottom: np.ndarray | None = None,
+                   seed: np.ndarray | None = None, classes=CLASSES) -> CameraOutput:
+        """:meth:`run` on cameras and images already read (:meth:`read`)."""
         cams = [c for c, _ in pairs]
         imgs = [i for _, i in pairs]
         ipm = ipm_mosaic(imgs, cams, self.frame, config=self.config.ipm, occupied=occupied,

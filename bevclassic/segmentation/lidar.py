@@ -99,12 +99,17 @@ class LidarSegmenter:
         self.config = config
         self.frame = EgoFrame.square(config.size_m, config.resolution)
 
-    def build(self, inputs: SensorInput) -> LidarBEV:
-        """The full front-end output (raster, per-cell statistics, ground, barriers)."""
+    def read(self, inputs: SensorInput) -> PointCloud:
+        """The sample's sweep, with up to ``max_history`` earlier ones accumulated into its ego frame."""
         from ..lidar.accumulate import accumulate
 
         sweeps = load_sweeps(inputs.sensors, inputs.root, max_history=self.config.max_history)
-        cloud = accumulate(sweeps) if len(sweeps) > 1 else sweeps[0][0]
+        return accumulate(sweeps) if len(sweeps) > 1 else sweeps[0][0]
+
+    def build(self, inputs: SensorInput, *, cloud: PointCloud | None = None) -> LidarBEV:
+        """The full front-end output (raster, per-cell statistics, ground, barriers), from
+        ``cloud`` when the caller already read it (:meth:`read`)."""
+        cloud = self.read(inputs) if cloud is None else cloud
         return lidar_bev(cloud, frame=self.frame, config=self.config.bev)
 
     def segment(self, inputs: SensorInput) -> BEVRaster:
