@@ -10,8 +10,8 @@ import pytest
 
 from bevclassic.errors import InputError
 from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
-from bevclassic.lidar import (GroundConfig, LidarBEVConfig, PointCloud, estimate_ground, lidar_bev,
-                              read_point_cloud)
+from bevclassic.lidar import (GroundConfig, LidarBEVConfig, MarchConfig, MaterialConfig, PointCloud,
+                              estimate_ground, lidar_bev, read_point_cloud)
 from bevclassic.lidar.accumulate import accumulate
 from bevclassic.lidar.simulate import simulate_sweep, write_sensor_files
 from bevclassic.raster import CLASSES, MapRaster, render_query
@@ -233,11 +233,11 @@ def test_low_level_reference_keeps_the_street_on_slopes(slope):
     pose = Pose2D(0.0, -2.0, 0.05)
     cloud = simulate_sweep(town, pose, rng=np.random.default_rng(0))
     gt = render_query(town.map, pose, FRAME)
-    out = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(level_reference="low"))
+    out = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(march=MarchConfig(level_reference="low")))
     assert _iou_valid(out.raster, gt, "drivable_area") >= 0.85
     assert _iou_valid(out.raster, gt, "walkway") >= 0.4
     with pytest.raises(ValueError, match="level_reference"):
-        lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(level_reference="lowest"))
+        lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(march=MarchConfig(level_reference="lowest")))
 
 
 @pytest.mark.parametrize("evidence", ["lines", "expected"])
@@ -284,8 +284,8 @@ def test_material_labels_tell_walkway_from_verge_and_step_aside_without_contrast
     gt = render_query(town.map, pose, FRAME)
     street_y = FRAME.pixel_centers_ego()[..., 1] + pose.y
     verge = (np.abs(street_y) > 8.5) & (np.abs(street_y) < 11.5)  # +0.12 m, terrain, not walkway
-    plain = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material_labels=False)).raster
-    mat = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material_labels=True)).raster
+    plain = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material=MaterialConfig(enabled=False))).raster
+    mat = lidar_bev(cloud, frame=FRAME, config=LidarBEVConfig(material=MaterialConfig(enabled=True))).raster
     walk_on_verge = lambda b: int(((b.layer("walkway") >= 0.5) & verge).sum())
     # the verge is raised like the sidewalk (3 cm lower) but darker: material takes ~30 % of
     # the geometry's walkway off it (measured 444 -> 307 cells) and keeps the street
@@ -294,8 +294,8 @@ def test_material_labels_tell_walkway_from_verge_and_step_aside_without_contrast
     # a sensor whose sidewalk looks like its asphalt: the gate leaves the geometry alone
     dull = SimLidarConfig(intensity_concrete=9.0, intensity_terrain=9.0)
     flat = simulate_sweep(town, pose, rng=np.random.default_rng(0), config=dull)
-    a = lidar_bev(flat, frame=FRAME, config=LidarBEVConfig(material_labels=False)).raster
-    b = lidar_bev(flat, frame=FRAME, config=LidarBEVConfig(material_labels=True)).raster
+    a = lidar_bev(flat, frame=FRAME, config=LidarBEVConfig(material=MaterialConfig(enabled=False))).raster
+    b = lidar_bev(flat, frame=FRAME, config=LidarBEVConfig(material=MaterialConfig(enabled=True))).raster
     assert np.array_equal(a.valid, b.valid) and np.array_equal(a.layers, b.layers)
 
 

@@ -4,9 +4,13 @@ Modules, in pipeline order:
 
 * :mod:`.io` -- readers of every lidar format (``read_point_cloud`` -> :class:`PointCloud`);
 * :mod:`.ground` -- slope- and camber-robust ground surface;
-* :mod:`.bev` -- per-cell statistics, curbs, obstacles, polar road/walkway/validity sweep
-  (``lidar_bev`` -> :class:`LidarBEV`);
+* :mod:`.curbs` -- curb steps in cells and along laser rings, joined into curb lines;
+* :mod:`.march` -- the polar march: road, walkway and validity along every azimuth;
+* :mod:`.material` -- road / walkway / other ground by calibrated intensity;
 * :mod:`.markings` -- paint from per-laser normalized intensity;
+* :mod:`.bev` -- assembles the steps into the BEV raster with per-cell statistics
+  (``lidar_bev`` -> :class:`LidarBEV`; options :class:`LidarBEVConfig`, one nested config
+  per step);
 * :mod:`.accumulate` -- several sweeps merged into the current ego frame;
 * :mod:`.simulate` -- a multi-beam lidar ray-cast against a synthetic town.
 
@@ -15,6 +19,9 @@ Importing this package is cheap (numpy only); OpenCV/scipy load inside functions
 from .io import LIDAR_FORMATS, PointCloud, guess_format, read_point_cloud
 from .ground import GroundConfig, GroundModel, estimate_ground
 from .markings import MarkingConfig, Markings
+from .curbs import CurbConfig
+from .march import MarchConfig
+from .material import MaterialConfig
 from .bev import CellStats, LidarBEV, LidarBEVConfig, lidar_bev
 # imported eagerly: the function shares its name with its module, and a lazy attribute
 # would be shadowed by the submodule once anything imports ``bevclassic.lidar.accumulate``
@@ -23,7 +30,7 @@ from .accumulate import accumulate
 __all__ = [
     "LIDAR_FORMATS", "PointCloud", "guess_format", "read_point_cloud",
     "GroundConfig", "GroundModel", "estimate_ground",
-    "MarkingConfig", "Markings",
+    "MarkingConfig", "Markings", "CurbConfig", "MarchConfig", "MaterialConfig",
     "CellStats", "LidarBEV", "LidarBEVConfig", "lidar_bev",
     "accumulate", "simulate_sweep", "SimLidarConfig", "write_sensor_files",
 ]
