@@ -2,8 +2,17 @@
 
 The lidar package (:mod:`bevclassic.lidar`) computes richer per-cell statistics;
 this module turns ego-frame points into the two masks the IPM and the road model
-take, so the camera stage also works with any point cloud (and while the lidar
-package is absent).
+take, so the camera stage also works with any point cloud.
+
+Heights are measured above the IPM's own ground plane (``z = ground_z_m``), not above
+the lidar front end's ground surface (:mod:`bevclassic.lidar.ground`), on purpose: the
+IPM projects every pixel onto that plane, so an obstacle's shadow is cast onto it and
+ground is "flat" where it lies on it (where the IPM puts its pixels in the right
+place). Measured on the 10 simulated samples of ``bevclassic synth --sensors
+lidar,camera --samples 5 --frames 3 --town-size 800`` (seeds 0 and 3, default fusion),
+heights above the lidar surface instead doubled the road seed (884 -> 1,738 px) with
+ground off the IPM plane, and the camera's drivable IoU fell 0.430 -> 0.413 (fused
+0.616 -> 0.611; walkway 0.385 -> 0.387, crossing 0.054 -> 0.059).
 """
 from __future__ import annotations
 
