@@ -95,7 +95,7 @@ def make_sample(level: str, index: int, seed_base: int = SEED_BASE):
     """(true pose, window, grid, query, seeded hypothesis) of sample ``index``."""
     from bevclassic.geometry import Pose2D, wrap_angle
     from bevclassic.grid import SearchGrid
-    from bevclassic.protocol import perturbed_window, sample_rng
+    from bevclassic.synth.search_window import perturbed_window, sample_rng
     from bevclassic.raster import render_query
     from bevclassic.synth import corrupt, sample_drive_pose
 

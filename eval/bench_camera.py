@@ -225,7 +225,7 @@ def _pose_task(job: tuple) -> dict:
     from bevclassic.grid import SearchGrid
     from bevclassic.lidar import simulate_sweep
     from bevclassic.lidar.simulate import write_sensor_files
-    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth.search_window import perturbed_window
     from bevclassic.synth.poses import odometry_rel_poses, trajectory_back
 
     k, pose, frames, keep_pictures, localize = job

@@ -116,7 +116,7 @@ def bench_simulated(n_samples: int, n_loc: int, seeds=(11, 12), rng_seed: int = 
     ground-truth layers inside the lidar's validity mask (all classes / markings only)."""
     from bevclassic.lidar import lidar_bev, simulate_sweep
     from bevclassic.localizer import Localizer
-    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth.search_window import perturbed_window
     from bevclassic.synth import make_town
     from bevclassic.synth.poses import sample_drive_pose
 
@@ -207,7 +207,7 @@ def bench_sim_localization(n: int, *, seeds=(11, 12, 13, 14), rng_seed: int = 0,
     from bevclassic.config import from_mapping
     from bevclassic.lidar import LidarBEVConfig, accumulate, lidar_bev, simulate_sweep
     from bevclassic.localizer import Localizer
-    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth.search_window import perturbed_window
     from bevclassic.synth import make_town
     from bevclassic.synth.poses import sample_drive_pose, trajectory_back
 
@@ -295,7 +295,7 @@ def _av2_inputs():
 def bench_av2(n_windows: int, rng_seed: int = 1, *, bev_options: dict | None = None, tag: str = "",
               pictures: bool = True):
     from bevclassic.localizer import Localizer
-    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth.search_window import perturbed_window
     from bevclassic.registry import create
     from bevclassic.vector.io import read_vector_map
     from bevclassic.vector.rasterize import rasterize, render_vector_query

@@ -2,7 +2,7 @@
 
 Every sample follows the paper's protocol: a drive pose on a synthetic town
 (:func:`bevclassic.synth.sample_drive_pose`), a 500 m window around it drawn by
-:func:`bevclassic.protocol.perturbed_window` (truth within +-200 m of the centre), a
+:func:`bevclassic.synth.search_window.perturbed_window` (truth within +-200 m of the centre), a
 10 x 10 grid of 50 m cells, the ground-truth query rendered at the pose and
 corrupted to each level (``clean`` / ``noisy`` / ``hard``). The index of a window is
 built once per method and reused by the three levels. Heading is unknown to the
@@ -61,7 +61,7 @@ def _make_retriever(method: str, options: dict):
 
 def run_job(job: dict) -> list[dict]:
     """One (seed, sample range) job: returns one record per (sample, method, level)."""
-    from bevclassic.protocol import perturbed_window, sample_rng
+    from bevclassic.synth.search_window import perturbed_window, sample_rng
     from bevclassic.synth import corrupt, sample_drive_pose
 
     town = _town(job["seed"], job["style"])

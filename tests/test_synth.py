@@ -8,7 +8,7 @@ import pytest
 
 from bevclassic.dataset import Dataset, validate_dataset
 from bevclassic.geometry import EgoFrame, Pose2D, angle_diff
-from bevclassic.protocol import perturbed_window, sample_rng
+from bevclassic.synth.search_window import perturbed_window, sample_rng
 from bevclassic.raster import CLASSES, render_query
 from bevclassic.synth import (LEVELS, CorruptionLevel, OdometryNoise, corrupt, make_town, odometry_rel_poses,
                               sample_drive_pose, trajectory_back, write_dataset)

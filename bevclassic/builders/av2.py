@@ -29,7 +29,7 @@ import numpy as np
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
 from ..geometry import EgoFrame, Pose2D
-from ..protocol import perturbed_window, sample_rng
+from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.av2 import read_av2_map
 from .common import BuildSummary, MapStore

@@ -1,9 +1,9 @@
 """``from-map``: the paper's ground-truth-segmentation protocol on any vector map.
 
-For every sample (seeded, reproducible per sample via :func:`bevclassic.protocol.sample_rng`):
+For every sample (seeded, reproducible per sample via :func:`bevclassic.synth.search_window.sample_rng`):
 
 1. a pose on the drivable area heading along the road (:func:`~.common.sample_road_pose`);
-2. the search window by the paper's rule (:func:`bevclassic.protocol.perturbed_window`:
+2. the search window by the paper's rule (:func:`bevclassic.synth.search_window.perturbed_window`:
    centre = truth + uniform(-200, 200) m per axis, 500 m x 500 m, snapped to pixels,
    shifted inside the map);
 3. the ground-truth BEV query (100 m x 100 m at 0.5 m/px) rendered from the map at the
@@ -22,7 +22,7 @@ from typing import Callable
 
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..geometry import EgoFrame
-from ..protocol import perturbed_window, sample_rng
+from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.model import VectorMap
 from .common import BuildSummary, MapStore, RoadSampler, poses_back_along, sample_road_pose

@@ -5,7 +5,7 @@ Per keyframe (``sample``) of every scene of the split, in scene order:
 * truth = the ego pose of the ``LIDAR_TOP`` keyframe ``sample_data`` (x, y and the yaw of
   its quaternion), in the map frame of the scene's location;
 * window = truth + uniform(-200, 200) m per axis, 500 m x 500 m at 0.5 m/px, 10 x 10
-  grid (:func:`bevclassic.protocol.perturbed_window`, seeded per sample), and a 500 m
+  grid (:func:`bevclassic.synth.search_window.perturbed_window`, seeded per sample), and a 500 m
   crop of the map expansion ``maps/expansion/<location>.json`` per sample, as the paper
   crops (``map_mode="shared"`` writes one map per location instead);
 * context: ``night`` / ``rain`` when the scene description says so;
@@ -33,7 +33,7 @@ from .._io import load_json
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
 from ..geometry import EgoFrame, Pose2D
-from ..protocol import perturbed_window, sample_rng
+from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.nuscenes import read_nuscenes_map
 from .common import BuildSummary, MapStore
@@ -138,7 +138,7 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
     out : dataset folder.
     version, split : tables version and split (see :func:`scenes_of_split`); ``scenes``
         overrides the split with explicit scene names.
-    seed : window seed (sample ``i`` of the run uses :func:`bevclassic.protocol.sample_rng`).
+    seed : window seed (sample ``i`` of the run uses :func:`bevclassic.synth.search_window.sample_rng`).
     history : previous keyframes per sample (each with its ground-truth query).
     gt_query : also write the ground-truth BEV query of each keyframe.
     cameras : reference the six cameras.

@@ -4,6 +4,9 @@
   classes, plus ground height, obstacle height and paint for sensor simulators);
 * :mod:`.poses`: :func:`sample_drive_pose`, :func:`trajectory_back`, odometry drift;
 * :mod:`.corrupt`: :func:`corrupt` with the levels ``clean``, ``noisy``, ``hard``;
+* :mod:`.search_window`: the paper's evaluation protocol, :func:`perturbed_window` (where the
+  search window lies around the truth) and :func:`sample_rng` (a random stream per sample),
+  also used by the real-data builders;
 * :mod:`.dataset`: :func:`write_dataset` (format v1).
 """
 from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context

@@ -1,12 +1,12 @@
 """Write a synthetic-town dataset in format v1.
 
 One dataset holds one town map (``maps/town.png``) and ``samples`` samples. Sample
-``i`` draws everything from :func:`bevclassic.protocol.sample_rng` ``(seed, i)``
+``i`` draws everything from :func:`bevclassic.synth.search_window.sample_rng` ``(seed, i)``
 streams, so it is identical whatever the number of samples:
 
 * ``pose``: :func:`~bevclassic.synth.poses.sample_drive_pose` (on a road inside the
   map, heading along it); query pixels that fall past the map edge are unknown;
-* ``window``: :func:`~bevclassic.protocol.perturbed_window` (paper protocol: truth
+* ``window``: :func:`~bevclassic.synth.search_window.perturbed_window` (paper protocol: truth
   uniform within +-200 m of the window centre, shifted to lie inside the map);
 * ``context``: ``night`` with probability 0.2 and ``rain`` with probability 0.2,
   independently; they make the corruption harder (see
@@ -38,7 +38,7 @@ import numpy as np
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import MissingExtraError
 from ..geometry import EgoFrame
-from ..protocol import perturbed_window, sample_rng
+from .search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context
 from .poses import OdometryNoise, odometry_rel_poses, sample_drive_pose, trajectory_back
