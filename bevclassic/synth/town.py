@@ -677,6 +677,40 @@ def _dividers(road: Road, centre_style: str, a0: float, a1: float, rng) -> list[
 # ---------------------------------------------------------------------------------------
 # the generator
 # ---------------------------------------------------------------------------------------
+@dataclass
+class _Network:
+    """The road graph that reaches the map: junction nodes, edges by (a, b), edges per node."""
+
+    nodes: np.ndarray
+    edges: dict
+    incident: dict
+
+    def leaving_dir(self, k, n):
+        e = self.edges[k]
+        return _unit(e.ta) if n == e.a else _unit(-e.tb)
+
+
+@dataclass
+class _Layers:
+    """The town's rasters while they are drawn (uint8 masks, float32 heights)."""
+
+    drivable: np.ndarray
+    side_ext: np.ndarray  # carriageway plus sidewalks
+    cross: np.ndarray
+    stop: np.ndarray
+    divider: np.ndarray
+    carpark: np.ndarray
+    paint_extra: np.ndarray  # paint that is no class (edge lines, stall lines)
+    obstacle: np.ndarray
+    lowered_kerb: np.ndarray
+    island: np.ndarray
+
+    @classmethod
+    def empty(cls, shape):
+        masks = {f: np.zeros(shape, np.uint8) for f in cls.__dataclass_fields__ if f != "obstacle"}
+        return cls(obstacle=np.zeros(shape, np.float32), **masks)
+
+
 def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, style: str = "organic") -> Town:
     """Generate a synthetic town (see the module docstring for what it contains).
 
@@ -695,19 +729,35 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
     -------
     Town
     """
-    import cv2
-
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if style not in STYLES:
         raise ValueError(f"style must be one of {STYLES}, got {style!r}")
     if not (isinstance(size_m, (int, float)) and 100.0 <= size_m <= 20000.0):
         raise ValueError(f"size_m must be between 100 and 20000 metres, got {size_m!r}")
+    # one random stream for every step, drawn in this order: a step that draws more or
+    # fewer numbers changes every later step of the same seed
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x70E1, STYLES.index(style)]))
     frame = MapFrame((0.0, 0.0, float(size_m), float(size_m)), resolution)
     cvs = _Canvas(frame)
-    H, W = frame.shape
+    net = _road_network(rng, size_m, style)
+    roundabouts = _roundabouts(rng, net, style)
+    roads, road_of = _roads(net, _junction_clearance(net, roundabouts))
+    lay = _Layers.empty(frame.shape)
+    _streets(cvs, rng, lay, roads, net, roundabouts)
+    _markings(cvs, rng, lay, roads, road_of, net, roundabouts)
+    park_cars, blocked = _carparks(cvs, rng, lay, roads, size_m)
+    walkway = (lay.side_ext > 0) & (lay.drivable == 0) & (lay.island == 0)
+    walkway[lay.lowered_kerb > 0] = False
+    # every roundabout island edge is kerbed (raised), its interior is grass (no class)
+    _buildings(cvs, rng, lay, roads, blocked, size_m)
+    _cars_and_poles(cvs, rng, lay, roads, park_cars)
+    ground = _ground_height(rng, lay, walkway)
+    return _town(lay, walkway, ground, frame, roads, net, roundabouts, seed, style)
 
+
+def _road_network(rng, size_m, style) -> _Network:
+    """The road graph of the style, keeping only the roads that come near the map."""
     if style == "grid":
         nodes, edges, xs, ys = _grid_graph(rng, size_m)
         E, _ = _build_edges(rng, nodes, edges, size_m, style, (xs, ys))
@@ -716,7 +766,6 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
         edges = _largest_component(len(nodes), edges)
         E, _ = _build_edges(rng, nodes, edges, size_m, style)
 
-    # keep only roads that come near the map
     keep = {}
     for k, e in E.items():
         p = e.points
@@ -728,59 +777,65 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
     for k in E:
         incident.setdefault(k[0], []).append(k)
         incident.setdefault(k[1], []).append(k)
+    return _Network(nodes, E, incident)
 
-    def leaving_dir(k, n):
-        e = E[k]
-        return _unit(e.ta) if n == e.a else _unit(-e.tb)
 
-    # roundabouts at some junctions away from arterials
+def _roundabouts(rng, net: _Network, style) -> dict:
+    """Roundabouts at some junctions away from arterials: node -> (outer, island radius)."""
+    E, nodes = net.edges, net.nodes
     roundabouts = {}
     if style == "organic":
-        for n, ks in incident.items():
+        for n, ks in net.incident.items():
             if 3 <= len(ks) <= 5 and all(E[k].kind != "arterial" for k in ks) and rng.random() < 0.12:
                 if all(np.hypot(*(nodes[n] - nodes[m])) > 150 for m in roundabouts):
                     outer = float(rng.uniform(13.0, 19.0))
                     roundabouts[n] = (outer, outer - float(rng.uniform(6.0, 7.5)))
+    return roundabouts
 
-    # junction clearance per (edge, node): how far the junction box reaches along the edge
+
+def _junction_clearance(net: _Network, roundabouts) -> dict:
+    """Per (edge, node): how far the junction box reaches along the edge, metres."""
+    E = net.edges
     clear: dict[tuple[tuple[int, int], int], float] = {}
-    for n, ks in incident.items():
+    for n, ks in net.incident.items():
         for k in ks:
             if len(ks) <= 2 and n not in roundabouts:
                 clear[(k, n)] = 0.0
                 continue
-            d = leaving_dir(k, n)
+            d = net.leaving_dir(k, n)
             r = max(E[o].width for o in ks) / 2 + 2.0
             for o in ks:
                 if o == k:
                     continue
-                th = math.acos(np.clip(np.dot(d, leaving_dir(o, n)), -1, 1))
+                th = math.acos(np.clip(np.dot(d, net.leaving_dir(o, n)), -1, 1))
                 th = max(th, math.radians(25))
                 r = max(r, (E[o].width / 2) / math.sin(th) + (E[k].width / 2) / math.tan(th) + 4.0
                         if th < math.pi / 2 else r)
             if n in roundabouts:
                 r = max(r, roundabouts[n][0] + 1.0)
             clear[(k, n)] = min(r, 35.0)
+    return clear
 
-    # -- layers -----------------------------------------------------------------------
-    drivable = np.zeros((H, W), np.uint8)
-    side_ext = np.zeros((H, W), np.uint8)
-    cross = np.zeros((H, W), np.uint8)
-    stop = np.zeros((H, W), np.uint8)
-    divider = np.zeros((H, W), np.uint8)
-    carpark = np.zeros((H, W), np.uint8)
-    paint_extra = np.zeros((H, W), np.uint8)
-    obstacle = np.zeros((H, W), np.float32)
-    lowered_kerb = np.zeros((H, W), np.uint8)
 
+def _roads(net: _Network, clear) -> tuple[list, dict]:
+    """The edges as :class:`Road` (resampled every metre), in edge order, and edge -> road index."""
+    E = net.edges
     roads = []
     for k in sorted(E):
         e = E[k]
         pts, s = _resample(e.points, 1.0)
         trim = (clear.get((k, e.a), 0.0), clear.get((k, e.b), 0.0))
         roads.append(Road(pts, s, e.width, e.lanes, e.sidewalk, e.kind, e.a, e.b, trim))
-    road_of = {k: i for i, k in enumerate(sorted(E))}
+    return roads, {k: i for i, k in enumerate(sorted(E))}
 
+
+def _streets(cvs, rng, lay: _Layers, roads, net: _Network, roundabouts) -> None:
+    """Carriageways and sidewalks, junction kerbs rounded, roundabout rings around islands."""
+    import cv2
+
+    frame, resolution = cvs.frame, cvs.res
+    H, W = frame.shape
+    drivable, side_ext, island = lay.drivable, lay.side_ext, lay.island
     for r in roads:
         cvs.polyline(drivable, r.points, r.width)
         if r.sidewalk > 0:
@@ -789,10 +844,10 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
             cvs.polyline(side_ext, r.points, r.width)
 
     # junction kerbs: round the corners by a closing around every junction
-    for n, ks in incident.items():
+    for n, ks in net.incident.items():
         if len(ks) < 3 and n not in roundabouts:
             continue
-        c = frame.to_pixel(nodes[n])
+        c = frame.to_pixel(net.nodes[n])
         rad = int(round(40.0 / resolution))
         c0, r0 = int(c[0]) - rad, int(c[1]) - rad
         cs, rs = slice(max(0, c0), min(W, c0 + 2 * rad)), slice(max(0, r0), min(H, r0 + 2 * rad))
@@ -809,14 +864,16 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
             roi[near] = np.maximum(roi[near], closed[near])
 
     # roundabouts: ring of drivable around a raised island
-    island = np.zeros((H, W), np.uint8)
     for n, (outer, inner) in roundabouts.items():
-        cvs.disc(drivable, nodes[n], outer)
-        cvs.disc(side_ext, nodes[n], outer + 3.0)
-        cvs.disc(island, nodes[n], inner)
+        cvs.disc(drivable, net.nodes[n], outer)
+        cvs.disc(side_ext, net.nodes[n], outer + 3.0)
+        cvs.disc(island, net.nodes[n], inner)
     drivable[island > 0] = 0
 
-    # markings per road
+
+def _markings(cvs, rng, lay: _Layers, roads, road_of, net: _Network, roundabouts) -> None:
+    """Zebras and stop lines at junction mouths and mid-block, dividers, arterial edge lines."""
+    E, incident = net.edges, net.incident
     cross_polys, stop_polys, div_polys = [], [], []
     for k, ri in road_of.items():
         r = roads[ri]
@@ -862,14 +919,23 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
                 for sgn in (-1, 1):
                     p = _sub(_offset(r.points, sgn * (r.width / 2 - 0.4)), r.s, a0, a1)
                     if p is not None:
-                        cvs.lines(paint_extra, [p])
+                        cvs.lines(lay.paint_extra, [p])
 
-    cvs.lines(cross, cross_polys)
-    cvs.lines(stop, stop_polys, width_m=0.5)
-    cvs.lines(divider, div_polys)
+    cvs.lines(lay.cross, cross_polys)
+    cvs.lines(lay.stop, stop_polys, width_m=0.5)
+    cvs.lines(lay.divider, div_polys)
 
-    # carparks beside minor roads, behind the sidewalk, with a driveway
-    blocked = cv2.dilate(side_ext, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+
+def _carparks(cvs, rng, lay: _Layers, roads, size_m) -> tuple[list, np.ndarray]:
+    """Carparks beside minor roads, behind the sidewalk, with a driveway and stall rows.
+
+    Returns the cars parked in the stalls ``[(centre, tangent, length, width, height)]`` and
+    the mask of ground already taken (streets, sidewalks, carparks).
+    """
+    import cv2
+
+    drivable, carpark = lay.drivable, lay.carpark
+    blocked = cv2.dilate(lay.side_ext, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
     n_cp = max(1, int(round(rng.uniform(0.8, 1.4) * (size_m / 1000.0) ** 2 * 14)))
     minor = [i for i, r in enumerate(roads) if r.kind in ("local", "collector") and r.length > 80]
     park_cars = []
@@ -895,7 +961,7 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
         # driveway from the carriageway into the carpark
         drive = np.array([c, c + nrm * (gap + 2.0)])
         cvs.polyline(drivable, drive, 6.0)
-        cvs.polyline(lowered_kerb, drive, 6.0)
+        cvs.polyline(lay.lowered_kerb, drive, 6.0)
         # stall rows along the carpark's far and near edges: paint lines + parked cars
         for row_sign in (-1, 1):
             row_c = centre + nrm * row_sign * (depth / 2 - 2.6)
@@ -904,16 +970,19 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
                 x = -length / 2 + 2 + j * 2.6
                 base = row_c + t * x
                 paint_line = np.array([base - nrm * row_sign * 2.5, base + nrm * row_sign * 2.5])
-                cvs.lines(paint_extra, [paint_line])
+                cvs.lines(lay.paint_extra, [paint_line])
                 if j < n_st and rng.random() < 0.6:
                     park_cars.append((base + t * 1.3, nrm, 4.5, 1.85, float(rng.uniform(1.4, 1.9))))
     drivable[carpark > 0] = 1
+    return park_cars, blocked
 
-    walkway = (side_ext > 0) & (drivable == 0) & (island == 0)
-    walkway[lowered_kerb > 0] = False
-    # every roundabout island edge is kerbed (raised), its interior is grass (no class)
 
-    # buildings in the blocks, set back behind the sidewalks
+def _buildings(cvs, rng, lay: _Layers, roads, blocked, size_m) -> None:
+    """Buildings set back behind the sidewalks (a second row in dense parts), then larger
+    ones in the block interiors where room is left; heights into ``lay.obstacle``."""
+    import cv2
+
+    frame, resolution = cvs.frame, cvs.res
     density = _smooth_noise(rng, (64, 64), 24, octaves=2)
     building_polys, building_h = [], []
     for r in roads:
@@ -971,9 +1040,14 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
                 building_polys.append(poly)
                 building_h.append(float(rng.uniform(6, 20)))
     for poly, h in zip(building_polys, building_h):
-        _max_poly(cvs, obstacle, poly, h)
+        _max_poly(cvs, lay.obstacle, poly, h)
 
-    # cars parked along ~50% of minor kerbs, poles along sidewalks
+
+def _cars_and_poles(cvs, rng, lay: _Layers, roads, park_cars) -> None:
+    """Cars parked along ~50 % of minor kerbs (and the carparks' ``park_cars``), poles along
+    sidewalks; heights into ``lay.obstacle``."""
+    obstacle = lay.obstacle
+    park_cars = list(park_cars)
     for r in roads:
         if r.kind in ("local", "collector") and r.width >= 6.0:
             for side in (-1, 1):
@@ -999,27 +1073,38 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
     for centre, t, length, width, h in park_cars:
         _max_poly(cvs, obstacle, _rect(centre, t, length, width), h)
 
-    # heights of the ground
+
+def _ground_height(rng, lay: _Layers, walkway) -> np.ndarray:
+    """Ground elevation: road 0, kerbed ground +0.15, other ground +0.12, on a smooth terrain."""
+    import cv2
+
+    H, W = lay.drivable.shape
     terrain = (_smooth_noise(rng, (H // 8 + 1, W // 8 + 1), 60, octaves=2) - 0.5) * 1.0
     terrain = cv2.resize(terrain, (W, H), interpolation=cv2.INTER_LINEAR)
     ground = np.full((H, W), 0.12, np.float32)
-    ground[drivable > 0] = 0.0
+    ground[lay.drivable > 0] = 0.0
     ground[walkway] = 0.15
-    ground[island > 0] = 0.15
-    ground[lowered_kerb > 0] = 0.02
+    ground[lay.island > 0] = 0.15
+    ground[lay.lowered_kerb > 0] = 0.02
     ground += terrain.astype(np.float32)
+    return ground
 
+
+def _town(lay: _Layers, walkway, ground, frame, roads, net: _Network, roundabouts, seed, style) -> Town:
+    """The class layers (markings only on the carriageway) and the paint, as a :class:`Town`."""
+    drivable = lay.drivable
+    H, W = frame.shape
     layers = np.zeros((len(CLASSES), H, W), bool)
     layers[CLASSES.index("drivable_area")] = drivable > 0
-    layers[CLASSES.index("ped_crossing")] = (cross > 0) & (drivable > 0)
+    layers[CLASSES.index("ped_crossing")] = (lay.cross > 0) & (drivable > 0)
     layers[CLASSES.index("walkway")] = walkway
-    layers[CLASSES.index("stop_line")] = (stop > 0) & (drivable > 0)
-    layers[CLASSES.index("carpark_area")] = carpark > 0
-    layers[CLASSES.index("divider")] = (divider > 0) & (drivable > 0)
+    layers[CLASSES.index("stop_line")] = (lay.stop > 0) & (drivable > 0)
+    layers[CLASSES.index("carpark_area")] = lay.carpark > 0
+    layers[CLASSES.index("divider")] = (lay.divider > 0) & (drivable > 0)
     paint = (layers[CLASSES.index("ped_crossing")] | layers[CLASSES.index("stop_line")]
-             | layers[CLASSES.index("divider")] | ((paint_extra > 0) & (drivable > 0)))
-    return Town(MapRaster(layers, CLASSES, frame), ground, obstacle, paint, frame, tuple(roads),
-                np.asarray(nodes, float), roundabouts, int(seed), style)
+             | layers[CLASSES.index("divider")] | ((lay.paint_extra > 0) & (drivable > 0)))
+    return Town(MapRaster(layers, CLASSES, frame), ground, lay.obstacle, paint, frame, tuple(roads),
+                np.asarray(net.nodes, float), roundabouts, int(seed), style)
 
 
 def _centre_tree(roads):
