@@ -467,3 +467,19 @@ def test_cloud_without_origins_uses_default_origin_everywhere():
     b = lidar_bev(bare, frame=FRAME, config=LidarBEVConfig(default_origin_xy=(float(org[0, 0]), float(org[0, 1]))))
     assert a.raster.valid.sum() > 1000
     assert np.array_equal(a.raster.valid, b.raster.valid) and np.array_equal(a.raster.layers, b.raster.layers)
+
+
+def test_ground_grid_is_a_map_frame_with_rows_along_ego_x():
+    # the ground model converts through geometry.MapFrame: row i = ego x, column j = ego y
+    from bevclassic.lidar.ground import GroundModel
+
+    n, cell, origin = 6, 2.0, -6.0
+    h = np.arange(n * n, dtype=np.float32).reshape(n, n)
+    g = GroundModel(h, np.ones((n, n), bool), cell, origin, np.array([0.0, 0.0, 1.0, 0.0]))
+    assert g.frame.shape == (n, n) and g.frame.resolution == cell
+    i, j = 4, 1
+    centre = np.array([[origin + (i + 0.5) * cell, origin + (j + 0.5) * cell]])  # ego x, y
+    assert g.height_at(centre)[0] == pytest.approx(h[i, j])
+    # half a cell further along ego x is half-way to the next row
+    assert g.height_at(centre + [[0.5 * cell, 0.0]])[0] == pytest.approx((h[i, j] + h[i + 1, j]) / 2)
+    assert g.height_at(centre + [[0.0, 0.5 * cell]])[0] == pytest.approx((h[i, j] + h[i, j + 1]) / 2)

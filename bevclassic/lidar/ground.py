@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import MapFrame
+
 __all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "fit_surface", "cell_percentile"]
 
 
@@ -53,6 +55,41 @@ class GroundConfig:
     seed: int = 0
 
 
+def _grid_frame(origin_m: float, cell_m: float, n: int) -> MapFrame:
+    """The ground grid as a :class:`~bevclassic.geometry.MapFrame`.
+
+    The frame is laid on the ego plane a quarter turn round: its world x is ego y and
+    its world y is minus ego x (:func:`_grid_xy`), so that its rows run along ego x
+    (row 0 behind the vehicle) and its columns along ego y, the layout of
+    ``GroundModel.height``. Every pixel <-> metre conversion of the ground model goes
+    through this frame.
+    """
+    far = origin_m + n * cell_m
+    return MapFrame((origin_m, -far, far, -origin_m), cell_m)
+
+
+def _grid_xy(xy: np.ndarray) -> np.ndarray:
+    """Ego (..., 2) -> the grid frame's world coordinates (ego y, -ego x)."""
+    xy = np.asarray(xy, float)
+    return np.stack([xy[..., 1], -xy[..., 0]], -1)
+
+
+def _cell_centres_ego(frame: MapFrame) -> tuple[np.ndarray, np.ndarray]:
+    """Ego x and y (each (n, n)) of the centres of the grid cells, ``[row, col]``."""
+    n = frame.shape[0]
+    rows, cols = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    g = frame.pixel_center(rows, cols)
+    return 0.0 - g[..., 1], g[..., 0]  # 0.0 - : no -0.0 at the centre row
+
+
+def _cells(frame: MapFrame, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row, col) of the grid cell holding each ego point (N, 2), and whether it is on the grid."""
+    rc = frame.rowcol(_grid_xy(xy))
+    n = frame.shape[0]
+    ci, cj = rc[..., 0], rc[..., 1]
+    return ci, cj, (ci >= 0) & (ci < n) & (cj >= 0) & (cj < n)
+
+
 @dataclass(frozen=True, eq=False)
 class GroundModel:
     """A ground height surface on a square ego-frame grid.
@@ -61,7 +98,7 @@ class GroundModel:
     ----------
     height : ndarray, (n, n) float32
         Ground z (ego frame) at cell centres; row ``i`` is ego x = ``origin + (i + 0.5) * cell``
-        (x increasing with the row), column ``j`` likewise ego y.
+        (x increasing with the row), column ``j`` likewise ego y (:attr:`frame`).
     support : ndarray, (n, n) bool
         Cells with own ground returns (the rest is interpolated).
     cell_m : float
@@ -77,12 +114,17 @@ class GroundModel:
     origin_m: float
     plane: np.ndarray
 
+    @property
+    def frame(self) -> MapFrame:
+        """The grid as a MapFrame (see :func:`_grid_frame`)."""
+        return _grid_frame(self.origin_m, self.cell_m, self.height.shape[0])
+
     def height_at(self, xy: np.ndarray) -> np.ndarray:
         """Ground z at ego points (..., 2), bilinear between cell centres (clamped at the edge)."""
-        xy = np.asarray(xy, float)
         n = self.height.shape[0]
-        fx = np.clip((xy[..., 0] - self.origin_m) / self.cell_m - 0.5, 0, n - 1.000001)
-        fy = np.clip((xy[..., 1] - self.origin_m) / self.cell_m - 0.5, 0, n - 1.000001)
+        uv = self.frame.to_pixel(_grid_xy(xy))
+        fx = np.clip(uv[..., 1] - 0.5, 0, n - 1.000001)
+        fy = np.clip(uv[..., 0] - 0.5, 0, n - 1.000001)
         i0 = np.floor(fx).astype(int)
         j0 = np.floor(fy).astype(int)
         ax = fx - i0
@@ -191,8 +233,7 @@ def _reachable(low_res: np.ndarray, have: np.ndarray, n: int, origin: float, cfg
     """
     from scipy.ndimage import minimum_filter
 
-    centres = origin + (np.arange(n) + 0.5) * cfg.cell_m
-    cx, cy = np.meshgrid(centres, centres, indexing="ij")
+    cx, cy = _cell_centres_ego(_grid_frame(origin, cfg.cell_m, n))
     start = np.hypot(cx - origin_xy[0], cy - origin_xy[1]) <= max(4.0, 1.5 * cfg.cell_m)
     # the vehicle stands on the coarse plane: the paths start at cells near it on that plane
     # (not on the roof of a car parked beside it)
@@ -247,9 +288,8 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
 
     n = int(round(2 * cfg.extent_m / cfg.cell_m))
     origin = -cfg.extent_m
-    ci = np.floor((xyz[:, 0] - origin) / cfg.cell_m).astype(int)
-    cj = np.floor((xyz[:, 1] - origin) / cfg.cell_m).astype(int)
-    inside = (ci >= 0) & (ci < n) & (cj >= 0) & (cj < n)
+    frame = _grid_frame(origin, cfg.cell_m, n)
+    ci, cj, inside = _cells(frame, xyz[:, :2])
     band = inside & (np.abs(resid) < cfg.band_m)
     flat = ci[band] * n + cj[band]
     low_res, count = cell_percentile(flat, resid[band], n * n, cfg.low_percentile)
@@ -281,8 +321,7 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
             if np.any(support) else surf
         keep = support
     # back from plane residuals to absolute ego z at the cell centres
-    centres = origin + (np.arange(n) + 0.5) * cfg.cell_m
-    cx, cy = np.meshgrid(centres, centres, indexing="ij")
+    cx, cy = _cell_centres_ego(frame)
     z0 = -(a * cx + b * cy + d) / c
     return GroundModel((height + z0).astype(np.float32), keep, float(cfg.cell_m), float(origin), plane)
 
@@ -311,9 +350,7 @@ def fit_surface(xyz: np.ndarray, *, like: GroundModel, sigma_m: float = 3.0,
     """
     xyz = np.asarray(xyz, np.float64)
     n = like.height.shape[0]
-    ci = np.floor((xyz[:, 0] - like.origin_m) / like.cell_m).astype(int)
-    cj = np.floor((xyz[:, 1] - like.origin_m) / like.cell_m).astype(int)
-    ok = (ci >= 0) & (ci < n) & (cj >= 0) & (cj < n)
+    ci, cj, ok = _cells(like.frame, xyz[:, :2])
     # residuals to ``like`` (a smooth surface): what is extrapolated is the difference, so
     # far from the points the result falls back to ``like``; it must not follow curbs
     res = xyz[ok, 2] - like.height_at(xyz[ok, :2])
