@@ -202,7 +202,8 @@ def coverage_precision(path: Path, scores: Sequence[SampleScore]) -> Path | None
     ax.set_xlabel("coverage (fraction of all samples with p_2m >= t)")
     ax.set_ylabel("precision (within 2 m)")
     ax.set_title("precision vs coverage (p_2m threshold sweep)", fontsize=10)
-    ax.legend(fontsize=7, loc="lower left")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="lower left")
     return _save(fig, path)
 
 

@@ -21,7 +21,6 @@ EXAMPLE = re.compile(r"(--(?:camera-)?set)\s+([A-Za-z_][\w.]*)=([^\s`]+)")
 PLACEHOLDERS = {"KEY", "key"}
 # README lines the lead replaces at merge (this branch may not edit README.md); once
 # replaced, the example is no longer extracted and this entry is unused
-PENDING_README = {"retriever.options.levels=3"}
 
 
 def _help_texts() -> dict[str, str]:
@@ -82,10 +81,7 @@ def test_examples_are_found():
     assert len(EXAMPLES) >= 12, EXAMPLES
 
 
-@pytest.mark.parametrize("source,command,flag,item", [
-    pytest.param(*ex, marks=pytest.mark.xfail(strict=True, reason="README.md fix pending at merge"))
-    if ex[0].startswith("README") and ex[3] in PENDING_README else ex
-    for ex in EXAMPLES], ids=[f"{ex[0]} {ex[2]} {ex[3]}" for ex in EXAMPLES])
+@pytest.mark.parametrize("source,command,flag,item", EXAMPLES, ids=[f"{ex[0]} {ex[2]} {ex[3]}" for ex in EXAMPLES])
 def test_documented_set_example_resolves(source, command, flag, item):
     if command == "train-retriever":
         pytest.importorskip("torch")

@@ -373,7 +373,7 @@ def test_segmenter_reads_written_sensor_files(tmp_path):
     bev = seg.segment(SensorInput(rec, {}, tmp_path))
     gt = render_query(town.map, now, FRAME)
     assert bev.classes == CLASSES and _iou_valid(bev, gt, "drivable_area") >= 0.85
-    bad = dict(rec, lidar_history=[{"lidar": rec["lidar"]}])
+    bad = dict(rec, lidar_history=[{"lidar": rec["lidar"], "rel_pose": {"x": 0.0}}])  # no rel_pose at all is placed by ICP now (test_icp.py)
     with pytest.raises(InputError, match="rel_pose"):
         seg.segment(SensorInput(bad, {}, tmp_path))
 
