@@ -190,9 +190,14 @@ def test_resume_loses_nothing_and_duplicates_nothing(planted, tmp_path):
     assert run.skipped == 5 and run.new == 11
     done_first = {digest_of_sample(ds, f"s{i:03d}") for i in range(5)}
     assert not done_first & set(CALLS)  # finished samples were not localized again
-    # a third call has nothing left to do
+    # a third call re-tries only the sample whose run raised (s012, planted); every other line stays
+    CALLS.clear()
     again = evaluate(ds, out, TEST_CONFIG, plots=False)
-    assert again.new == 0 and path.read_bytes() == after
+    assert again.retried == 1 and again.new == 1 and len(CALLS) == 1
+    lines = {json.loads(line)["id"]: line for line in path.read_bytes().splitlines()}
+    assert sorted(lines) == sorted(ids)  # still one line per sample
+    assert {k: v for k, v in lines.items() if k != "s012"} == {
+        json.loads(line)["id"]: line for line in after.splitlines() if json.loads(line)["id"] != "s012"}
 
 
 def digest_of_sample(root: Path, sid: str) -> str:
