@@ -48,7 +48,7 @@ NUS = "nuscenes-onenorth-0061"
 L2 = "lanelet2-karlsruhe/mapping_example.osm"
 #: a 500 m window of the Karlsruhe map holding five of its six classes (the stop lines
 #: of this map lie in clusters without lanelets)
-L2_WINDOW = (-1047.5, 21.0, -547.5, 521.0)
+L2_WINDOW = (-339.5, 355.0, 160.5, 855.0)
 
 
 def alignment_profile(xy: np.ndarray, T: np.ndarray, vmap, *, res: float = 0.25) -> dict:
@@ -143,7 +143,7 @@ def main(argv=None) -> int:
     wpx = win.layers.reshape(len(win.classes), -1).sum(1)
     pic = save_rgb(REPO / "maps" / "karlsruhe_500m.png", colorize(win.layers, win.classes))
     lines += ["## Lanelet2 Karlsruhe: every class in the raster", "",
-              f"Map frame `{l2.frame}` (local tangent plane), extent "
+              f"Map frame `{l2.frame}` (UTM minus a whole-km offset, bevclassic.geodesy), extent "
               f"{l2.bounds[2] - l2.bounds[0]:.0f} m x {l2.bounds[3] - l2.bounds[1]:.0f} m, "
               f"{len(l2.repairs)} geometry repair(s): " + "; ".join(l2.repairs), "",
               "| class | features | pixels, whole map (0.5 m/px) | pixels, 500 m window |", "|---|---|---|---|"]

@@ -12,7 +12,6 @@ from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
 from bevclassic.raster import CLASSES
 from bevclassic.vector import (VectorMap, make_area, make_line, map_frame_for, rasterize,
                                read_vector_map, render_vector_query)
-from bevclassic.vector.lanelet2 import LocalTangentPlane
 
 
 # --- model ------------------------------------------------------------------------------
@@ -215,15 +214,6 @@ def _osm(tmp_path, lat0=49.0, lon0=8.4):
     return p
 
 
-def test_local_tangent_plane_is_metric():
-    tp = LocalTangentPlane(49.0, 8.4)
-    # WGS84 at 49 N: 0.01 deg of latitude is 1112.1 m, 0.01 deg of longitude 731.7 m
-    en = tp.forward(np.array([49.0, 49.01, 49.0]), np.array([8.4, 8.4, 8.41]))
-    assert np.allclose(en[0], 0, atol=1e-6)
-    assert en[1, 1] == pytest.approx(1112.1, abs=0.3) and abs(en[1, 0]) < 1e-3
-    assert en[2, 0] == pytest.approx(731.7, abs=0.3)
-
-
 def test_lanelet2_reader_classes_and_geometry(tmp_path):
     vm = read_vector_map(_osm(tmp_path))
     c = vm.count()
@@ -234,7 +224,7 @@ def test_lanelet2_reader_classes_and_geometry(tmp_path):
     assert park.area == pytest.approx(600.0, rel=0.01)
     assert vm.of_class("divider")[0].dash_m == (3.0, 6.0)
     assert len(vm.lanes) == 1 and vm.lanes[0].length == pytest.approx(100.0, rel=0.01)
-    assert vm.frame.startswith("lanelet2:enu(")
+    assert vm.frame.startswith("lanelet2:utm32N-(") and vm.projection.zone == 32
 
 
 def test_lanelet2_missing_node_and_bad_xml(tmp_path):
@@ -293,10 +283,13 @@ def test_geojson_in_wgs84_is_projected_to_metres(tmp_path):
     ring = [[8.4, 49.0], [8.401, 49.0], [8.401, 49.001], [8.4, 49.001], [8.4, 49.0]]
     p = tmp_path / "square_walkway.geojson"
     p.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
-    vm = read_vector_map(p, "geojson", wgs84=True)
-    x0, y0, x1, y1 = vm.bounds
-    assert x1 - x0 == pytest.approx(73.2, abs=0.2) and y1 - y0 == pytest.approx(111.2, abs=0.2)
-    assert "enu(" in vm.frame
+    for kw in ({"wgs84": True}, {}):           # explicit, and recognised by its coordinate ranges
+        vm = read_vector_map(p, "geojson", **kw)
+        # (the UTM 32N grid is turned by 0.45 deg at 8.4 E, so compare side lengths, not the box)
+        ext = np.asarray(vm.features[0].geometry.exterior.coords)
+        sides = sorted(np.round(np.linalg.norm(np.diff(ext, axis=0), axis=1), 1))
+        assert sides[0] == pytest.approx(73.2, abs=0.2) and sides[-1] == pytest.approx(111.2, abs=0.2)
+        assert ":utm32N-(" in vm.frame
     with pytest.raises(InputError, match="not longitude/latitude"):
         (tmp_path / "m.geojson").write_text(json.dumps({"type": "Polygon", "coordinates": [
             [[0, 0], [500, 0], [500, 500], [0, 0]]]}))

@@ -8,6 +8,7 @@ crops a 500 m window per sample), so a 6,019-sample run never holds the whole ci
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,13 +83,27 @@ class MapStore:
         if self.mode == "shared":
             raster = self.shared_raster()
             if self._shared_rel is None:
-                self._shared_rel = self.writer.add_map(self.name, raster)
+                self._shared_rel = self._add_map(self.name, raster)
                 self.n_maps += 1
             return self._shared_rel, raster.crop(window)
         crop = rasterize(self.vmap, MapFrame(tuple(window), self.resolution))
         self.n_maps += 1
         name = sample_id if sample_id.startswith(self.name) else f"{self.name}_{sample_id}"
-        return self.writer.add_map(name, crop), crop
+        return self._add_map(name, crop), crop
+
+    def _add_map(self, name: str, raster: MapRaster) -> str:
+        """writer.add_map, plus the map's frame (and projection from lat/lon) in its sidecar:
+        extra keys that format-v1 readers ignore."""
+        rel = self.writer.add_map(name, raster)
+        side_path = (self.writer.root / rel).with_suffix(".json")
+        side = json.loads(side_path.read_text())
+        side["frame"] = self.vmap.frame
+        if self.vmap.projection is not None:
+            side["projection"] = self.vmap.projection.to_json()
+        tmp = side_path.with_name(side_path.name + ".tmp")
+        tmp.write_text(json.dumps(side) + "\n")
+        tmp.replace(side_path)
+        return rel
 
     def query(self, pose: Pose2D, frame: EgoFrame) -> BEVRaster:
         """Ground-truth BEV query at ``pose`` (unknown outside the vector map's extent)."""

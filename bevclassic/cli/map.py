@@ -60,6 +60,8 @@ def run(args) -> int:
     write_bitmask_png(out, raster.layers)
     side = {"resolution_m": frame.resolution, "bounds": list(frame.bounds), "classes": list(raster.classes),
             "frame": vmap.frame, "source": str(args.map), "repairs": list(vmap.repairs)}
+    if vmap.projection is not None:
+        side["projection"] = vmap.projection.to_json()
     out.with_suffix(".json").write_text(json.dumps(side, indent=1) + "\n")
     h, w = frame.shape
     print(f"wrote {out} ({w} x {h} px at {frame.resolution} m/px, bounds {list(frame.bounds)}) "

@@ -9,12 +9,17 @@ counted in :attr:`VectorMap.notes`. A bare geometry (like the nuScenes drivable-
 files) takes ``default_class``, or the class named in the file name
 (``onenorth_drivable_area.json`` -> ``drivable_area``).
 
-Coordinates are used as they are: they must already be metres in a local frame
-(x east, y north), as in the nuScenes files. Standard WGS84 GeoJSON (longitude,
-latitude) is read with ``wgs84=True``: coordinates are projected to the local tangent
-plane about the centre of their bounding box, as for Lanelet2
-(:class:`~bevclassic.vector.lanelet2.LocalTangentPlane`). Lines may carry ``width_m``
-and ``dashed`` properties.
+Coordinates: GeoJSON's default is WGS84 longitude/latitude (RFC 7946), but many map
+files (the nuScenes ones) hold metres in a local frame. Which one a file holds is decided
+by ``wgs84`` (True / False), else by a ``crs`` member (a geographic CRS such as
+``urn:ogc:def:crs:OGC:1.3:CRS84`` or ``EPSG:4326`` -> degrees; Web Mercator
+``EPSG:3857`` -> unprojected to degrees first, its "metres" are not ground metres;
+any other projected CRS, e.g. a UTM zone -> metres as given), else by the coordinate
+ranges (:func:`bevclassic.geodesy.looks_like_lonlat`: all within +-180/+-90 and
+spanning at most 5 units). Degrees are projected with :mod:`bevclassic.geodesy` (UTM of
+the map centre minus a whole-km offset; frame ``geojson:<stem>:utm32N-(...)``) and the
+decision is listed in :attr:`VectorMap.notes`. Lines may carry ``width_m`` and
+``dashed`` properties.
 """
 from __future__ import annotations
 
@@ -43,7 +48,7 @@ def _class_from_name(path: Path) -> str | None:
 
 def read_geojson(path: str | Path, *, class_property: str = "layer", default_class: str | None = None,
                  class_map: Mapping[str, str] | None = None, dash_m: tuple[float, float] = (3.0, 6.0),
-                 wgs84: bool = False) -> VectorMap:
+                 wgs84: bool | None = None) -> VectorMap:
     """Read a GeoJSON file into a :class:`VectorMap`.
 
     Parameters
@@ -54,8 +59,8 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         default: inferred from the file name when it names exactly one class.
     class_map : property value -> class (default :data:`DEFAULT_CLASS_MAP`).
     dash_m : (on, off) metres for lines with ``"dashed": true``.
-    wgs84 : coordinates are (longitude, latitude) degrees; project them to a local
-        tangent plane (frame ``geojson:<stem>:enu(lat0,lon0)``).
+    wgs84 : True: coordinates are (longitude, latitude) degrees; False: metres;
+        None (default): decided by the ``crs`` member or the coordinate ranges.
     """
     path = Path(path)
     src = str(path)
@@ -81,7 +86,7 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
     else:
         raise InputError(f"unsupported GeoJSON type {d['type']!r}", file=path, key="type")
 
-    project = _wgs84_projector(items, path) if wgs84 else None
+    project, how = _projector(d, items, path, wgs84)
     repairs: list[str] = []
     features = []
     skipped: dict[str, int] = {}
@@ -124,42 +129,93 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                 features.append(make_line(pts, id=fid if gtype == "LineString" else f"{fid}[{j}]", cls=cls,
                                           width_m=props.get("width_m"), dash_m=dash_m if dashed else None,
                                           source=src))
-    notes = tuple(f"skipped {n} feature(s) of {k!r}" for k, n in sorted(skipped.items()))
-    frame = f"geojson:{path.stem}" + (f":{project.name.split(':', 1)[1]}" if project is not None else "")
-    return VectorMap(tuple(features), frame=frame, source=src, repairs=tuple(repairs), notes=notes)
+    notes = (how,) + tuple(f"skipped {n} feature(s) of {k!r}" for k, n in sorted(skipped.items()))
+    proj = getattr(project, "projection", None)
+    frame = f"geojson:{path.stem}" + (f":{project.name}" if project is not None else "")
+    return VectorMap(tuple(features), frame=frame, source=src, repairs=tuple(repairs), notes=notes,
+                     projection=proj)
 
 
-def _wgs84_projector(items, path):
-    """A function mapping nested [lon, lat] lists to [east, north] metres (with ``.name``)."""
-    import numpy as np
-
-    from .lanelet2 import LocalTangentPlane
-
+def _all_points(items) -> list:
     pts = []
 
     def collect(c):
-        if c and isinstance(c[0], (int, float)):
+        if c and isinstance(c[0], (int, float)) and not isinstance(c[0], bool):
             pts.append(c[:2])
         else:
             for x in c:
-                collect(x)
+                if isinstance(x, list):
+                    collect(x)
     for _, feat in items:
         g = feat.get("geometry") if isinstance(feat, Mapping) else None
         if isinstance(g, Mapping) and isinstance(g.get("coordinates"), list):
             collect(g["coordinates"])
-    if not pts:
+    return pts
+
+
+def _crs_name(d) -> str | None:
+    crs = d.get("crs")
+    if crs is None:
+        return None
+    name = crs.get("properties", {}).get("name") if isinstance(crs, Mapping) else crs
+    if not isinstance(name, str) or not name:
+        return "?"
+    return name
+
+
+def _projector(d, items, path, wgs84):
+    """(function mapping nested [lon, lat] lists to [x, y] metres with ``.name`` and
+    ``.projection``, or None for metres as given; one line saying what was decided)."""
+    import numpy as np
+
+    from ..geodesy import looks_like_lonlat, projection_for
+
+    pts = [p for p in _all_points(items) if len(p) >= 2]
+    a = np.asarray(pts, float).reshape(-1, 2) if pts else np.zeros((0, 2))
+    crs_name, pre = _crs_name(d), None
+    if wgs84 is None and crs_name is not None:
+        from pyproj import CRS
+        from pyproj.exceptions import CRSError
+
+        try:
+            crs = CRS.from_user_input(crs_name.replace("urn:ogc:def:crs:OGC:1.3:CRS84", "OGC:CRS84"))
+        except CRSError:
+            raise InputError(f"unknown coordinate reference system {crs_name!r}", file=path, key="crs") from None
+        if crs.is_geographic:
+            wgs84, how = True, f"crs {crs_name}: coordinates read as longitude/latitude degrees"
+        elif crs.to_epsg() in (3857, 900913):
+            from pyproj import Transformer
+
+            pre = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+            wgs84, how = True, f"crs {crs_name} (Web Mercator): unprojected to degrees, then projected"
+            if len(a):
+                lon, lat = pre.transform(a[:, 0], a[:, 1])
+                a = np.c_[lon, lat]
+        else:
+            wgs84, how = False, f"crs {crs_name}: coordinates read as metres as given"
+    elif wgs84 is None:
+        wgs84 = looks_like_lonlat(a)
+        how = ("coordinates read as longitude/latitude degrees (all within +-180/+-90, spanning <= 5)" if wgs84
+               else "coordinates read as metres (a file in degrees needs a crs member or wgs84=True)")
+    else:
+        how = "coordinates read as " + ("longitude/latitude degrees (wgs84=True)" if wgs84 else "metres (wgs84=False)")
+    if not wgs84:
+        return None, how
+    if not len(a):
         raise InputError("no coordinates to project", file=path)
-    a = np.asarray(pts, float)
-    if np.abs(a[:, 0]).max() > 180 or np.abs(a[:, 1]).max() > 90:
-        raise InputError("wgs84=True but coordinates are not longitude/latitude degrees", file=path)
-    tp = LocalTangentPlane((a[:, 1].min() + a[:, 1].max()) / 2, (a[:, 0].min() + a[:, 0].max()) / 2)
+    if not np.isfinite(a).all() or np.abs(a[:, 0]).max() > 180 or np.abs(a[:, 1]).max() > 90:
+        raise InputError("coordinates are not longitude/latitude degrees (outside +-180 / +-90)", file=path)
+    proj = projection_for(a[:, 1], a[:, 0])
+    # one vectorized pyproj call for every point of the file, looked up per vertex
+    table = dict(zip(map(tuple, np.asarray(pts, float)[:, :2].tolist()), proj.forward(a[:, 1], a[:, 0]).tolist()))
 
     def project(c):
         if c and isinstance(c[0], (int, float)):
-            return tp.forward(np.array([c[1]]), np.array([c[0]]))[0].tolist()
+            return table[(float(c[0]), float(c[1]))]
         return [project(x) for x in c]
-    project.name = tp.name
-    return project
+    project.name = proj.name
+    project.projection = proj
+    return project, how
 
 
 def write_geojson(vmap: VectorMap, path: str | Path) -> Path:

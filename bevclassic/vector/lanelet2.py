@@ -2,13 +2,11 @@
 
 Projection
 ----------
-Every node's (lat, lon) on the WGS84 ellipsoid (height 0) is converted to ECEF and
-then to the local east-north-up tangent plane about the map origin (default: the
-centre of the nodes' lat/lon bounding box, or ``origin=(lat, lon)``). For a city map
-of a few kilometres the tangent plane differs from a transverse Mercator projection
-about the same origin by millimetres, and unlike UTM it has no zone boundary or
-scale factor: one metre in the raster is one metre on the ground. The frame is named
-``lanelet2:enu(<lat0>,<lon0>)`` in :attr:`VectorMap.frame`.
+Every node's (lat, lon) goes through :mod:`bevclassic.geodesy`: by default the UTM zone
+of the map centre (what Lanelet2's ``UtmProjector`` uses) minus a whole-kilometre offset,
+so positions equal Lanelet2's UTM positions up to that offset. The frame is named
+``lanelet2:utm32N-(456000,5428000)`` (for Karlsruhe) in :attr:`VectorMap.frame` and the
+projection is kept in :attr:`VectorMap.projection` (map sidecars record it).
 
 Tagging -> classes (Lanelet2 tagging specification)
 ---------------------------------------------------
@@ -30,7 +28,6 @@ traffic islands, regulatory elements) is skipped and counted in ``notes``.
 """
 from __future__ import annotations
 
-import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -40,62 +37,24 @@ from shapely.geometry import LineString, Polygon
 from shapely.ops import linemerge, polygonize
 
 from ..errors import InputError
+from ..geodesy import Projection, projection_for
 from ._lines import centerline, orient_pair
 from .model import VectorMap, make_area, make_line
 
-__all__ = ["read_lanelet2", "LocalTangentPlane"]
-
-_WGS84_A = 6378137.0
-_WGS84_F = 1 / 298.257223563
-_WGS84_E2 = _WGS84_F * (2 - _WGS84_F)
-
-
-class LocalTangentPlane:
-    """WGS84 (lat, lon) degrees <-> local east/north metres about an origin (height 0).
-
-    Parameters
-    ----------
-    lat0, lon0 : origin in degrees.
-    """
-
-    def __init__(self, lat0: float, lon0: float):
-        self.lat0, self.lon0 = float(lat0), float(lon0)
-        self._o = self._ecef(np.array([self.lat0]), np.array([self.lon0]))[0]
-        la, lo = math.radians(self.lat0), math.radians(self.lon0)
-        # rows: east, north, up unit vectors in ECEF
-        self._R = np.array([[-math.sin(lo), math.cos(lo), 0.0],
-                            [-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
-                            [math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)]])
-
-    @staticmethod
-    def _ecef(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
-        la, lo = np.radians(lat_deg), np.radians(lon_deg)
-        n = _WGS84_A / np.sqrt(1 - _WGS84_E2 * np.sin(la) ** 2)
-        return np.stack([n * np.cos(la) * np.cos(lo), n * np.cos(la) * np.sin(lo),
-                         n * (1 - _WGS84_E2) * np.sin(la)], -1)
-
-    def forward(self, lat_deg, lon_deg) -> np.ndarray:
-        """(N,) lat, (N,) lon degrees -> (N, 2) east, north metres."""
-        enu = (self._ecef(np.asarray(lat_deg, float), np.asarray(lon_deg, float)) - self._o) @ self._R.T
-        return enu[..., :2]
-
-    @property
-    def name(self) -> str:
-        return f"lanelet2:enu({self.lat0:.7f},{self.lon0:.7f})"
-
+__all__ = ["read_lanelet2"]
 
 _DIVIDER_WIDTH = {"line_thin": 0.12, "line_thick": 0.25}
 _DASH = (3.0, 6.0)
 
 
-def read_lanelet2(path: str | Path, *, origin: tuple[float, float] | None = None) -> VectorMap:
-    """Read a Lanelet2 OSM file into a :class:`VectorMap` in a local tangent-plane frame.
+def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") -> VectorMap:
+    """Read a Lanelet2 OSM file into a :class:`VectorMap` in a metric frame.
 
     Parameters
     ----------
     path : ``.osm`` file.
-    origin : (lat, lon) degrees of the frame origin; default the centre of the nodes'
-        bounding box.
+    projection : a :class:`~bevclassic.geodesy.Projection`, or the ``kind`` for
+        :func:`~bevclassic.geodesy.projection_for` ("auto", "utm", "tmerc").
     """
     path = Path(path)
     src = str(path)
@@ -116,9 +75,11 @@ def read_lanelet2(path: str | Path, *, origin: tuple[float, float] | None = None
     if not ids:
         raise InputError("no nodes in the file", file=path, key="node")
     lats_a, lons_a = np.array(lats), np.array(lons)
-    if origin is None:
-        origin = ((lats_a.min() + lats_a.max()) / 2, (lons_a.min() + lons_a.max()) / 2)
-    proj = LocalTangentPlane(*origin)
+    if not (np.isfinite(lats_a).all() and np.isfinite(lons_a).all()
+            and np.abs(lats_a).max() <= 90 and np.abs(lons_a).max() <= 180):
+        bad = int(np.flatnonzero(~(np.abs(lats_a) <= 90) | ~(np.abs(lons_a) <= 180))[0])
+        raise InputError("node latitude/longitude out of range", file=path, key=f"node {ids[bad]}")
+    proj = projection if isinstance(projection, Projection) else projection_for(lats_a, lons_a, kind=projection)
     xy = proj.forward(lats_a, lons_a)
     node_xy = dict(zip(ids, xy))
 
@@ -206,7 +167,7 @@ def read_lanelet2(path: str | Path, *, origin: tuple[float, float] | None = None
         elif wtype == "zebra_marking":
             features.append(make_line(way_xy(wid, key), id=key, cls="ped_crossing", width_m=0.5, source=src))
     notes = tuple(f"skipped {n} {k}" for k, n in sorted(skipped.items()))
-    return VectorMap(tuple(features), frame=proj.name, source=src, repairs=tuple(repairs), notes=notes,
+    return VectorMap(tuple(features), frame=f"lanelet2:{proj.name}", projection=proj, source=src, repairs=tuple(repairs), notes=notes,
                      lanes=tuple(lanes))
 
 

@@ -12,7 +12,8 @@ Every reader (nuScenes, GeoJSON, Argoverse 2, Lanelet2) turns its file into a
 
 Coordinates are metres in a local metric world frame (x east, y north), named by
 :attr:`VectorMap.frame` (e.g. ``"nuscenes:singapore-onenorth"``, ``"av2:PIT city"``,
-``"lanelet2:enu(49.005,8.416)"``).
+``"lanelet2:utm32N-(456000,5428000)"``); maps read from latitude/longitude also carry
+their :class:`~bevclassic.geodesy.Projection` (:attr:`VectorMap.projection`).
 """
 from __future__ import annotations
 
@@ -109,6 +110,9 @@ class VectorMap:
     lanes : tuple of LineString
         Optional lane centerlines in driving direction (used to sample realistic poses);
         never rasterized.
+    projection : bevclassic.geodesy.Projection or None
+        How the frame was made from WGS84 latitude/longitude (None for maps that come in
+        metres); recorded in map sidecars so positions can be turned back into lat/lon.
     """
 
     features: tuple[Feature, ...]
@@ -117,6 +121,7 @@ class VectorMap:
     repairs: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
     lanes: tuple[LineString, ...] = ()
+    projection: object = None
     bounds: tuple[float, float, float, float] = field(init=False)
 
     def __post_init__(self):
