@@ -1,7 +1,7 @@
 """``bevclassic dataset``: build format-v1 datasets from real data.
 
     bevclassic dataset nuscenes --dataroot DIR --version v1.0-trainval --split val --out DIR
-    bevclassic dataset from-map MAP --format nuscenes|geojson|av2|lanelet2 --samples N \\
+    bevclassic dataset from-map MAP --format nuscenes|geojson|av2|lanelet2|osm --samples N \\
         --level clean|noisy|hard --out DIR
     bevclassic dataset av2 LOGDIR --out DIR
 """
@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import sys
 import time
+
+#: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
+MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
 
 
 def add_arguments(p):
@@ -28,7 +31,7 @@ def add_arguments(p):
 
     f = sub.add_parser("from-map", help="ground-truth queries on a vector map (paper's GT-segmentation protocol)")
     f.add_argument("map", help="vector map file")
-    f.add_argument("--format", choices=("nuscenes", "geojson", "av2", "lanelet2"), default=None,
+    f.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
     f.add_argument("--samples", type=int, required=True, help="number of samples")
     f.add_argument("--level", choices=("clean", "noisy", "hard"), default="clean",

@@ -1,7 +1,7 @@
 """``bevclassic map``: read vector maps and render them to base-map rasters.
 
     bevclassic map info MAP [--format F]
-    bevclassic map render MAP --format nuscenes|geojson|av2|lanelet2 \\
+    bevclassic map render MAP --format nuscenes|geojson|av2|lanelet2|osm \\
         [--window x0 y0 x1 y1] --res 0.5 --out maps/NAME.png [--no-preview]
 
 ``render`` writes the bitmask PNG (dataset format v1 base map), its georeference
@@ -15,16 +15,19 @@ import sys
 import time
 from pathlib import Path
 
+#: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
+MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
+
 
 def add_arguments(p):
     sub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     info = sub.add_parser("info", help="summarise a vector map (classes, extent, repairs)")
     info.add_argument("map", help="vector map file")
-    info.add_argument("--format", choices=("nuscenes", "geojson", "av2", "lanelet2"), default=None,
+    info.add_argument("--format", choices=MAP_FORMATS, default=None,
                       help="map format (default: guessed from the file)")
     r = sub.add_parser("render", help="render a vector map (or a window of it) to a base-map PNG")
     r.add_argument("map", help="vector map file")
-    r.add_argument("--format", choices=("nuscenes", "geojson", "av2", "lanelet2"), default=None,
+    r.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
     r.add_argument("--window", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), default=None,
                    help="world window in metres (default: the whole map)")

@@ -1,4 +1,4 @@
-"""Vector maps: one typed model, readers for nuScenes / GeoJSON / Argoverse 2 / Lanelet2,
+"""Vector maps: one typed model, readers for nuScenes / GeoJSON / Argoverse 2 / Lanelet2 / OpenStreetMap,
 and rasterization into base maps.
 
 >>> from bevclassic.vector import read_vector_map, rasterize, map_frame_for  # doctest: +SKIP

@@ -7,6 +7,7 @@ so validity and repairs are handled once) and add it to :data:`READERS`.
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Callable
 
@@ -36,18 +37,44 @@ def _lanelet2(path, **kw):
     return read_lanelet2(path, **kw)
 
 
+def _osm(path, **kw):
+    from .osm import read_osm
+    return read_osm(path, **kw)
+
+
 #: format name -> reader(path, **options) -> VectorMap
 READERS: dict[str, Callable[..., VectorMap]] = {
-    "nuscenes": _nuscenes, "geojson": _geojson, "av2": _av2, "lanelet2": _lanelet2,
+    "nuscenes": _nuscenes, "geojson": _geojson, "av2": _av2, "lanelet2": _lanelet2, "osm": _osm,
 }
+
+_LANELET_TAG = re.compile(rb"""k\s*=\s*["']type["']\s+v\s*=\s*["']lanelet["']""")
+
+
+def _is_lanelet2_xml(path: Path, chunk: int = 1 << 22) -> bool:
+    """True when a plain OSM XML holds a ``type=lanelet`` relation: Lanelet2 maps are OSM
+    XML too, so the content decides. Streams the file (relations come last) and stops at
+    the first hit."""
+    tail = b""
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk)
+            if not block:
+                return False
+            if _LANELET_TAG.search(tail + block):
+                return True
+            tail = block[-64:]
 
 
 def guess_format(path: str | Path) -> str:
-    """Format from the file name/content: ``.osm`` -> lanelet2, ``log_map_archive_*`` -> av2,
-    a JSON with a top-level ``type`` -> geojson, otherwise nuscenes."""
+    """Format from the file name/content: ``.osm`` holding ``type=lanelet`` relations ->
+    lanelet2, other ``.osm`` / ``.osm.bz2`` / ``.osm.gz`` / ``.osm.pbf`` -> osm,
+    ``log_map_archive_*`` -> av2, a JSON with a top-level ``type`` -> geojson, otherwise nuscenes."""
     path = Path(path)
-    if path.suffix.lower() == ".osm":
-        return "lanelet2"
+    name = path.name.lower()
+    if name.endswith(".osm"):
+        return "lanelet2" if path.is_file() and _is_lanelet2_xml(path) else "osm"
+    if name.endswith((".osm.bz2", ".osm.gz", ".osm.pbf", ".pbf")):
+        return "osm"
     if path.name.startswith("log_map_archive_"):
         return "av2"
     if path.suffix.lower() in (".geojson",):

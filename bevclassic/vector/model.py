@@ -30,7 +30,7 @@ from ..errors import InputError
 from ..raster import CLASSES
 
 __all__ = [
-    "AreaFeature", "LineFeature", "Feature", "VectorMap", "make_area", "make_line",
+    "AreaFeature", "LineFeature", "Feature", "VectorMap", "make_area", "make_area_from_geometry", "make_line",
     "LINE_WIDTH_M", "AREA_CLASSES", "LINE_CLASSES",
 ]
 
@@ -254,6 +254,28 @@ def make_area(exterior: Sequence, holes: Iterable[Sequence] = (), *, id: str, cl
         repairs.append(f"{id}: zero-area polygon dropped")
         return None
     return AreaFeature(str(id), cls, poly)
+
+
+def make_area_from_geometry(geom, *, id: str, cls: str, source: str | Path | None = None,
+                            repairs: list[str] | None = None) -> AreaFeature | None:
+    """An :class:`AreaFeature` from a shapely (Multi)Polygon that a reader built itself (e.g.
+    a buffered centreline): kept as it is when valid, else repaired like :func:`make_area`;
+    None when it has no area (recorded in ``repairs``)."""
+    src = str(source) if source is not None else None
+    g = _polygonal(geom)
+    if not g.is_empty and not g.is_valid:
+        if repairs is None:
+            raise InputError(f"invalid polygon ({shapely.is_valid_reason(g)})", file=src, key=id)
+        repairs.append(f"{id}: {shapely.is_valid_reason(g)}; repaired with make_valid")
+        g = _polygonal(shapely.make_valid(g))
+    if g.is_empty or g.area <= 0:
+        if repairs is not None:
+            repairs.append(f"{id}: zero-area polygon dropped")
+        return None
+    b = np.asarray(g.bounds, float)
+    if not np.all(np.isfinite(b)):
+        raise InputError("polygon has NaN or infinite coordinates", file=src, key=id)
+    return AreaFeature(str(id), cls, g)
 
 
 def _polygonal(g) -> Polygon | MultiPolygon:

@@ -1,0 +1,446 @@
+"""OpenStreetMap extracts (``.osm`` XML, ``.osm.bz2``, ``.osm.gz``, ``.osm.pbf``) read with
+pyosmium and drawn as the paper's classes.
+
+OSM maps roads as centrelines, so areas are built from tags at their physical size.
+Every number below is a documented default that a tag overrides.
+
+Roads -> ``drivable_area``
+--------------------------
+Ways with ``highway`` in :data:`ROAD_WIDTH_M` (vehicle classes; ``track``,
+``construction``, ``proposed``, ``raceway``, ... are skipped and counted) become their
+centreline buffered to the carriageway width (round joins and ends, so junctions close):
+
+1. ``width`` in metres (``"7"``, ``"7.5 m"``; values outside 1..40 m are ignored, noted);
+2. else ``lanes`` x :data:`LANE_WIDTH_M` (3.5 m on motorway/trunk, 3.25 m elsewhere);
+3. else the class default of :data:`ROAD_WIDTH_M` (two-way carriageway); a one-way way
+   of a class that is two-way by default gets 60 % of it, at least 3.5 m.
+
+``oneway=yes|true|1|-1`` (and the implied one-way of ``motorway``, ``*_link`` of motorway
+and ``junction=roundabout``) decides the side of stop lines, whether a centre divider is
+inferred, and the driving direction of :attr:`VectorMap.lanes` (the centre of the right
+lane both ways on a two-way road, traffic on the right unless ``driving_side="left"``).
+
+Walkways -> ``walkway``
+-----------------------
+``highway=footway|pedestrian|path`` ways (``footway=sidewalk`` included) and
+``highway=cycleway`` with ``foot=designated|yes`` (shared foot/cycle paths) at ``width``,
+else :data:`WALK_WIDTH_M`; closed ``highway=pedestrian|footway`` ways and multipolygons
+with ``area=yes`` as areas; ``sidewalk=both|left|right|yes`` (and ``sidewalk:left``,
+``sidewalk:right``, ``sidewalk:both`` = ``yes``) on a road as a 2 m band (or
+``sidewalk:width``) along the carriageway edge on that side (``separate`` / ``no``: none
+drawn, the sidewalk is its own way or absent). ``highway=steps`` is skipped.
+
+Crossings -> ``ped_crossing``
+-----------------------------
+``footway=crossing`` (and ``path``/``cycleway=crossing``) ways as a 3 m band
+(:data:`CROSSING_DEPTH_M`, the depth of a zebra) along the way, clipped to the
+carriageway; ``highway=crossing`` nodes and nodes with a ``crossing`` tag on a road as a
+3 m-deep band across that road at the node, its full width. ``crossing=unmarked|no|
+informal`` has no paint and is skipped.
+
+Stop lines -> ``stop_line``
+---------------------------
+``highway=stop`` nodes on a road: a 0.5 m line across the approach half of the
+carriageway (the whole width on a one-way road). The approach direction is the node's
+``direction=forward|backward`` (relative to the way), else the way's direction on a
+one-way road, else towards the nearer end of the way (where the junction is). With
+``signal_stop_lines=True`` (default) ``highway=traffic_signals`` nodes on a road (not on
+its junction nodes) get the same line, *inferred*: a signal-controlled approach has a
+painted stop line, but OSM records the signal, not the paint.
+
+Parking -> ``carpark_area``
+---------------------------
+``amenity=parking`` areas (closed ways or multipolygons) whose ``parking`` is absent or
+``surface`` (``underground``, ``multi-storey``, ``rooftop``, ... are not on the ground
+surface and are skipped), and ``parking=surface`` areas.
+
+Centre divider -> ``divider`` (inferred)
+----------------------------------------
+OSM does not map paint. A two-way road with ``lanes >= 2`` (tagged, or the class's
+marked-lane default in :data:`ROAD_WIDTH_M`: only primary to tertiary and trunk; residential
+and smaller streets are usually unmarked and get one only when tagged) gets a dashed
+0.12 m centre line (3 m on, 6 m off) along its centreline.
+
+Projection: :mod:`bevclassic.geodesy` (UTM of the map centre minus a whole-km offset);
+frame ``osm:utm35N-(385000,6671000)``.
+
+Memory: pyosmium streams the file; node locations live in its C++ location index
+(``node_index``, default ``flex_mem``: sparse for extracts, dense for planet-size
+files; ``dense_file_array,PATH`` keeps them on disk), never as Python objects; Python
+holds only the coordinates of the ways and areas that are drawn, as numpy arrays.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, Polygon
+
+from ..errors import InputError
+from ..geodesy import Projection, projection_for
+from .model import LINE_WIDTH_M, VectorMap, make_area, make_area_from_geometry, make_line
+
+__all__ = ["read_osm", "ROAD_WIDTH_M", "LANE_WIDTH_M", "WALK_WIDTH_M", "CROSSING_DEPTH_M", "OSM_SUFFIXES"]
+
+#: file endings read by this reader
+OSM_SUFFIXES = (".osm", ".osm.bz2", ".osm.gz", ".osm.pbf", ".pbf")
+
+#: highway class -> (two-way carriageway width m, marked lanes of a two-way road).
+#: Carriageway widths of urban European roads (3.0-3.5 m lanes); motorways and links are
+#: mapped one carriageway per way in OSM, so theirs is one direction.
+ROAD_WIDTH_M = {
+    "motorway": (7.5, 2), "trunk": (7.0, 2), "primary": (7.0, 2), "secondary": (6.5, 2), "tertiary": (6.0, 2),
+    "motorway_link": (4.0, 1), "trunk_link": (4.0, 1), "primary_link": (4.0, 1), "secondary_link": (4.0, 1),
+    "tertiary_link": (4.0, 1), "unclassified": (5.5, 1), "residential": (5.5, 1), "living_street": (4.5, 1),
+    "service": (3.5, 1), "road": (5.5, 1), "busway": (3.5, 1),
+}
+#: lane width when a road gives ``lanes`` but no ``width``
+LANE_WIDTH_M = {"motorway": 3.5, "trunk": 3.5, "motorway_link": 3.5, "trunk_link": 3.5}
+_LANE_DEFAULT = 3.25
+_IMPLIED_ONEWAY = ("motorway", "motorway_link")
+#: walkway class -> width m when the way gives none
+WALK_WIDTH_M = {"footway": 2.0, "pedestrian": 4.0, "path": 1.5, "cycleway": 2.5, "sidewalk": 2.0}
+#: depth of a zebra crossing along the road (stripe length), m
+CROSSING_DEPTH_M = 3.0
+_NO_PAINT = ("unmarked", "no", "informal")
+_OFF_SURFACE_PARKING = ("underground", "multi-storey", "rooftop", "garage_boxes", "carports", "sheds")
+_DIVIDER = (0.12, (3.0, 6.0))
+_WIDTH_RE = re.compile(r"^\s*(\d+(?:[.,]\d+)?)\s*(m|meters?|metres?)?\s*$")
+
+
+def _width(tags, key, notes, where) -> float | None:
+    v = tags.get(key)
+    if v is None:
+        return None
+    m = _WIDTH_RE.match(v)
+    w = float(m.group(1).replace(",", ".")) if m else None
+    if w is None or not 1.0 <= w <= 40.0:
+        notes[f"ignored {key}={v!r} (not 1..40 m)"] = notes.get(f"ignored {key}={v!r} (not 1..40 m)", 0) + 1
+        return None
+    return w
+
+
+def _lanes(tags) -> int | None:
+    try:
+        n = int(tags.get("lanes", ""))
+    except ValueError:
+        return None
+    return n if 1 <= n <= 12 else None
+
+
+def _oneway(tags, hw) -> int:
+    """+1 one-way along the way, -1 against it, 0 two-way."""
+    v = tags.get("oneway")
+    if v in ("yes", "true", "1"):
+        return 1
+    if v == "-1" or v == "reverse":
+        return -1
+    if v in ("no", "false", "0"):
+        return 0
+    return 1 if (hw in _IMPLIED_ONEWAY or tags.get("junction") in ("roundabout", "circular")) else 0
+
+
+class _Road:
+    __slots__ = ("id", "hw", "lonlat", "refs", "width", "oneway", "lanes", "sidewalk", "sidewalk_w", "xy")
+
+    def __init__(self, id, hw, lonlat, refs, width, oneway, lanes, sidewalk, sidewalk_w):
+        self.id, self.hw, self.lonlat, self.refs = id, hw, lonlat, refs
+        self.width, self.oneway, self.lanes = width, oneway, lanes
+        self.sidewalk, self.sidewalk_w = sidewalk, sidewalk_w
+        self.xy = None
+
+
+def _sidewalk_sides(tags) -> tuple[bool, bool]:
+    """(left, right) sidewalks drawn from the road's tags."""
+    v = tags.get("sidewalk") or tags.get("sidewalk:both")
+    left = right = False
+    if v in ("both", "yes"):
+        left = right = True
+    elif v == "left":
+        left = True
+    elif v == "right":
+        right = True
+    left = left or tags.get("sidewalk:left") == "yes" or tags.get("sidewalk:both") == "yes"
+    right = right or tags.get("sidewalk:right") == "yes" or tags.get("sidewalk:both") == "yes"
+    return left, right
+
+
+def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving_side: str = "right",
+             signal_stop_lines: bool = True, node_index: str = "flex_mem") -> VectorMap:
+    """Read an OpenStreetMap extract into a :class:`VectorMap` (tags -> classes: module docstring).
+
+    Parameters
+    ----------
+    path : ``.osm``, ``.osm.bz2``, ``.osm.gz`` or ``.osm.pbf`` file.
+    projection : a :class:`~bevclassic.geodesy.Projection` or the ``kind`` for
+        :func:`~bevclassic.geodesy.projection_for` ("auto", "utm", "tmerc").
+    driving_side : "right" or "left": the side of stop lines and lanes on two-way roads.
+    signal_stop_lines : also infer stop lines at ``highway=traffic_signals`` nodes.
+    node_index : pyosmium location index (``flex_mem``, ``sparse_mem_array``,
+        ``dense_file_array,/tmp/nodes.idx``, ...).
+    """
+    import osmium
+
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise InputError("map file not found", file=path)
+    if driving_side not in ("right", "left"):
+        raise ValueError(f"driving_side must be 'right' or 'left', got {driving_side!r}")
+    notes: dict[str, int] = {}
+
+    def note(what: str, n: int = 1):
+        notes[what] = notes.get(what, 0) + n
+
+    roads: list[_Road] = []
+    walks: list[tuple[str, np.ndarray, float]] = []        # (id, lonlat, width)
+    crossings_w: list[tuple[str, np.ndarray]] = []          # footway=crossing ways
+    areas: list[tuple[str, str, object]] = []              # (id, class, shapely lon/lat geometry)
+    special: dict[int, tuple[str, dict]] = {}               # node id -> (kind, tags)
+    wkb = osmium.geom.WKBFactory()
+    keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
+    try:
+        fp = (osmium.FileProcessor(src).with_locations(node_index)
+              .with_areas(osmium.filter.KeyFilter("amenity", "parking", "highway"))
+              .with_filter(osmium.filter.KeyFilter(*keys)))
+        for o in fp:
+            tags = o.tags
+            if o.is_node():
+                hw = tags.get("highway")
+                if hw == "crossing" or ("crossing" in tags and hw != "traffic_signals"):
+                    if tags.get("crossing") in _NO_PAINT:
+                        note("unmarked crossing nodes")
+                    else:
+                        special[o.id] = ("crossing", dict(tags))
+                elif hw == "stop" or (hw == "traffic_signals" and signal_stop_lines):
+                    special[o.id] = ("stop" if hw == "stop" else "signals", dict(tags))
+                continue
+            if o.is_area():
+                cls = _area_class(tags)
+                if cls is not None:
+                    try:
+                        g = shapely.from_wkb(bytes.fromhex(wkb.create_multipolygon(o)))
+                    except RuntimeError:
+                        note("areas that pyosmium could not assemble")
+                        continue
+                    kind = "way" if o.from_way() else "relation"
+                    areas.append((f"{kind} {o.orig_id()}", cls, g))
+                continue
+            if not o.is_way():
+                continue
+            hw = tags.get("highway")
+            if hw is None:
+                continue
+            if tags.get("area") == "yes":
+                continue                                     # drawn from its area
+            pts = [(n.lon, n.lat, n.ref) for n in o.nodes if n.location.valid()]
+            if len(pts) < len(o.nodes):
+                note("way nodes without a location (outside the extract)", len(o.nodes) - len(pts))
+            if len(pts) < 2:
+                continue
+            arr = np.array(pts, float)
+            lonlat = arr[:, :2]
+            wid = f"way {o.id}"
+            foot = tags.get("footway") or tags.get("path") or tags.get("cycleway")
+            if foot == "crossing" and hw in ("footway", "path", "cycleway"):
+                if tags.get("crossing") in _NO_PAINT:
+                    note("unmarked crossing ways")
+                else:
+                    crossings_w.append((wid, lonlat))
+            elif hw in ROAD_WIDTH_M:
+                lanes = _lanes(tags)
+                oneway = _oneway(tags, hw)
+                width = _width(tags, "width", notes, wid)
+                if width is None and lanes is not None:
+                    width = lanes * LANE_WIDTH_M.get(hw, _LANE_DEFAULT)
+                if width is None:
+                    width = ROAD_WIDTH_M[hw][0]
+                    if oneway and hw not in _IMPLIED_ONEWAY and not hw.endswith("_link"):
+                        width = max(3.5, 0.6 * width)
+                if lanes is None:
+                    lanes = ROAD_WIDTH_M[hw][1]
+                roads.append(_Road(wid, hw, lonlat, np.array([p[2] for p in pts], np.int64), width, oneway, lanes,
+                                   _sidewalk_sides(tags),
+                                   _width(tags, "sidewalk:width", notes, wid) or WALK_WIDTH_M["sidewalk"]))
+            elif hw in ("footway", "pedestrian", "path") or (
+                    hw == "cycleway" and tags.get("foot") in ("designated", "yes")):
+                w = _width(tags, "width", notes, wid) or WALK_WIDTH_M[hw]
+                walks.append((wid, lonlat, w))
+            else:
+                note(f"highway={hw} ways")
+    except (RuntimeError, osmium.InvalidLocationError) as e:
+        raise InputError(f"cannot read OSM data ({e})", file=path) from None
+
+    # -- one projection for everything drawn ---------------------------------------------
+    parts = [r.lonlat for r in roads] + [w[1] for w in walks] + [c[1] for c in crossings_w]
+    parts += [shapely.get_coordinates(g) for _, _, g in areas]
+    parts += [np.array([[0.0, 0.0]])[:0]]
+    allpts = np.concatenate(parts)
+    if not len(allpts):
+        raise InputError("no roads, walkways or parking areas in the file (is it an OSM extract?)", file=path)
+    proj = projection if isinstance(projection, Projection) else \
+        projection_for(allpts[:, 1], allpts[:, 0], kind=projection)
+    # one pyproj call for every way vertex, handed back in the order of the parts
+    xy_all = proj.forward(allpts[:, 1], allpts[:, 0])
+    ends = np.cumsum([len(q) for q in parts])
+    n_ways = len(roads) + len(walks) + len(crossings_w)
+    way_xy = iter(np.split(xy_all[:ends[n_ways - 1]] if n_ways else xy_all[:0], ends[:n_ways - 1]))
+
+    def fwd(lonlat):
+        return proj.forward(lonlat[:, 1], lonlat[:, 0])
+
+    features, repairs, lanes_out = [], [], []
+    right = -1.0 if driving_side == "right" else 1.0        # shapely offset: + = left
+    for r in roads:
+        r.xy = next(way_xy)
+        line = LineString(r.xy)
+        if line.length <= 0:
+            continue
+        poly = line.buffer(r.width / 2, cap_style="round", join_style="round")
+        f = _area(poly, id=r.id, cls="drivable_area", src=src, repairs=repairs)
+        if f is not None:
+            features.append(f)
+        for side, on in zip((1.0, -1.0), r.sidewalk):
+            if on:
+                band = line.offset_curve(side * (r.width / 2 + r.sidewalk_w / 2), join_style="mitre")
+                g = band.buffer(r.sidewalk_w / 2, cap_style="flat")
+                f = _area(g, id=f"{r.id}.sidewalk:{'left' if side > 0 else 'right'}", cls="walkway", src=src,
+                          repairs=repairs)
+                if f is not None:
+                    features.append(f)
+        if not r.oneway and r.lanes >= 2:
+            features.append(make_line(r.xy, id=f"{r.id}.centre", cls="divider", width_m=_DIVIDER[0],
+                                      dash_m=_DIVIDER[1], source=src))
+        lanes_out.extend(_lane_lines(line, r, right))
+    for wid, lonlat, w in walks:
+        line = LineString(next(way_xy))
+        if line.length > 0:
+            f = _area(line.buffer(w / 2, cap_style="round", join_style="round"), id=wid, cls="walkway", src=src,
+                      repairs=repairs)
+            if f is not None:
+                features.append(f)
+    for aid, cls, g in areas:
+        g = shapely.transform(g, fwd)
+        f = _area(g, id=aid, cls=cls, src=src, repairs=repairs)
+        if f is not None:
+            features.append(f)
+
+    road_polys = [f.geometry for f in features if f.cls == "drivable_area"]
+    tree = shapely.STRtree(road_polys) if road_polys else None
+
+    def carriageway_near(g):
+        if tree is None:
+            return Polygon()
+        idx = tree.query(g)
+        return shapely.union_all([road_polys[i] for i in idx]) if len(idx) else Polygon()
+
+    for wid, lonlat in crossings_w:
+        line = LineString(next(way_xy))
+        if line.length <= 0:
+            continue
+        band = line.buffer(CROSSING_DEPTH_M / 2, cap_style="flat")
+        g = band.intersection(carriageway_near(band))
+        f = _area(g, id=wid, cls="ped_crossing", src=src, repairs=repairs) if not g.is_empty else None
+        if f is None:
+            note("crossing ways that meet no road")
+        else:
+            features.append(f)
+    features += _node_features(roads, special, note, src, repairs, right)
+    notes_t = tuple(f"skipped {n} {k}" if not k.startswith("ignored") else f"{k}: {n}x"
+                    for k, n in sorted(notes.items()))
+    return VectorMap(tuple(features), frame=f"osm:{proj.name}", source=src, repairs=tuple(repairs), notes=notes_t,
+                     lanes=tuple(lanes_out), projection=proj)
+
+
+def _area_class(tags) -> str | None:
+    parking = tags.get("parking")
+    if tags.get("amenity") == "parking":
+        return "carpark_area" if parking in (None, "surface") else None
+    if parking == "surface":
+        return "carpark_area"
+    if tags.get("highway") in ("pedestrian", "footway") and tags.get("area") == "yes":
+        return "walkway"
+    return None
+
+
+def _area(g, *, id, cls, src, repairs):
+    return make_area_from_geometry(g, id=id, cls=cls, source=src, repairs=repairs)
+
+
+def _lane_lines(line: LineString, r: _Road, right: float) -> list[LineString]:
+    """Lane centrelines in driving direction: the way (reversed for oneway=-1), or the centre
+    of the right-hand lane in each direction of a two-way road."""
+    if r.oneway:
+        return [LineString(np.asarray(line.coords)[::-1])] if r.oneway < 0 else [line]
+    out = []
+    for sign in (1.0, -1.0):
+        off = line.offset_curve(right * sign * r.width / 4)
+        if off.geom_type != "LineString" or off.length <= 0:
+            off = line
+        c = np.asarray(off.coords)
+        out.append(LineString(c if sign > 0 else c[::-1]))
+    return out
+
+
+def _node_features(roads, special, note, src, repairs, right):
+    """Crossing bands and stop lines at the special nodes that lie on roads."""
+    if not special:
+        return []
+    ids = np.fromiter(special, np.int64, len(special))
+    where: dict[int, list[tuple[_Road, int]]] = {}
+    if roads:
+        refs = np.concatenate([r.refs for r in roads])
+        road_of = np.repeat(np.arange(len(roads)), [len(r.refs) for r in roads])
+        start = np.r_[0, np.cumsum([len(r.refs) for r in roads])[:-1]]
+        for j in np.flatnonzero(np.isin(refs, ids)):
+            r = roads[road_of[j]]
+            where.setdefault(int(refs[j]), []).append((r, int(j - start[road_of[j]])))
+    out = []
+    for nid, (kind, tags) in special.items():
+        on = where.get(nid)
+        if not on:
+            note(f"{kind} nodes on no road")
+            continue
+        # the way that runs through the node (not one that ends there), else any
+        interior = [(r, k) for r, k in on if 0 < k < len(r.refs) - 1]
+        if kind != "crossing" and (len(interior) > 1 or len(on) > 2):
+            note(f"{kind} nodes on a junction (no approach side)")
+            continue
+        r, k = (interior or on)[0]
+        xy = r.xy
+        p = xy[k]
+        d = xy[min(k + 1, len(xy) - 1)] - xy[max(k - 1, 0)]
+        n = float(np.hypot(*d))
+        if n == 0:
+            continue
+        t = d / n
+        left = np.array([-t[1], t[0]])
+        nid_s = f"node {nid}"
+        if kind == "crossing":
+            half = r.width / 2 + 0.25
+            a, b = CROSSING_DEPTH_M / 2 * t, half * left
+            ring = [p - a - b, p + a - b, p + a + b, p - a + b]
+            f = make_area(ring, id=nid_s, cls="ped_crossing", source=src, repairs=repairs)
+            if f is not None:
+                out.append(f)
+            continue
+        # approach direction along the way: +1 = vehicles move with the way's node order
+        dirn = {"forward": 1, "backward": -1}.get(tags.get("direction") or tags.get("traffic_signals:direction")
+                                                  or tags.get("stop:direction") or "")
+        if dirn is None:
+            dirn = r.oneway or (1 if (len(xy) - 1 - k) <= k else -1)
+        move = t * dirn
+        side = np.array([-move[1], move[0]]) * right         # left of travel x -1: the right-hand side
+        half = r.width / 2
+        ends = [p - half * side, p + half * side] if r.oneway else [p, p + half * side]
+        out.append(make_line(ends, id=nid_s, cls="stop_line", width_m=LINE_WIDTH_M["stop_line"], source=src))
+    return out
+
+
+def is_osm_path(path: str | Path) -> bool:
+    """True for the file endings this reader takes."""
+    name = Path(path).name.lower()
+    return any(name.endswith(s) for s in OSM_SUFFIXES)
+
