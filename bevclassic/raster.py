@@ -7,6 +7,8 @@ validity mask: pixels the sensors did not observe are *unknown*, not "no road".
 """
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -19,6 +21,8 @@ from .geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
 __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
     "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
+    "RasterTooLargeError", "check_raster_size", "max_raster_mb", "set_max_raster_mb", "MAX_RASTER_ENV",
+    "DEFAULT_MAX_RASTER_MB",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.
@@ -27,6 +31,80 @@ CLASSES: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_li
 #: The classes painted on the road surface: thin, and seen by perception only near the sensor,
 #: so corruption, retrieval and fusion treat them apart from the area classes.
 MARKING_CLASSES: tuple[str, ...] = ("ped_crossing", "stop_line", "divider")
+
+
+# --- the one raster-size guard --------------------------------------------------------------
+#: environment variable holding the raster-size limit in MiB (``--max-raster-mb`` sets it per run)
+MAX_RASTER_ENV = "BEVCLASSIC_MAX_RASTER_MB"
+#: default limit of one raster allocation, MiB. 2 GiB: a 6-class map rasterizes at ~3 bytes per
+#: pixel and class, so this is ~110 Mpx (a 5 km x 5 km city at 0.5 m/px; every real map of the
+#: project is under 25 Mpx) and leaves room on an 8-16 GB laptop; a window of 20 km x 20 km at
+#: 0.5 m/px (1.6 Gpx, 18.8 GB measured) is refused before any memory is touched.
+DEFAULT_MAX_RASTER_MB = 2048.0
+_limit_override: float | None = None
+
+
+class RasterTooLargeError(InputError):
+    """A raster that the user's window / resolution / file asks for exceeds the size limit."""
+
+
+def _valid_limit(v, where: str) -> float:
+    try:
+        mb = float(v)
+    except (TypeError, ValueError):
+        mb = float("nan")
+    if not (math.isfinite(mb) and mb > 0):
+        raise InputError(f"the raster-size limit must be a positive number of MiB, got {v!r}", key=where)
+    return mb
+
+
+def set_max_raster_mb(mb: float | None) -> None:
+    """Set the raster-size limit of this process in MiB (None: back to the environment/default)."""
+    global _limit_override
+    _limit_override = None if mb is None else _valid_limit(mb, "--max-raster-mb")
+
+
+def max_raster_mb() -> float:
+    """The limit in force: :func:`set_max_raster_mb`, else ``$BEVCLASSIC_MAX_RASTER_MB``, else
+    :data:`DEFAULT_MAX_RASTER_MB`."""
+    if _limit_override is not None:
+        return _limit_override
+    env = os.environ.get(MAX_RASTER_ENV)
+    return DEFAULT_MAX_RASTER_MB if env in (None, "") else _valid_limit(env, MAX_RASTER_ENV)
+
+
+def check_raster_size(shape: Sequence[int], channels: int = 1, bytes_per_value: float = 1.0, *,
+                      what: str = "raster", file=None, line: int | None = None, key: str | None = None) -> int:
+    """Estimate the bytes of a raster before it is allocated and refuse it above the limit.
+
+    Parameters
+    ----------
+    shape : (H, W) pixels.
+    channels : layers (classes) allocated at once.
+    bytes_per_value : bytes per pixel and channel at the allocation's peak (temporary copies
+        included, e.g. 3 for rasterization: uint8 canvas, bool copy, stacked result).
+    what, file, line, key : named in the message (e.g. "map window [0, 0, 20000, 20000] at 0.5 m/px").
+
+    Returns
+    -------
+    The estimated bytes.
+
+    Raises
+    ------
+    RasterTooLargeError
+        Above :func:`max_raster_mb`; the message gives the size, the limit and how to raise it.
+    """
+    h, w = (int(v) for v in shape)
+    if h <= 0 or w <= 0:
+        raise InputError(f"{what}: empty raster ({h} x {w} px)", file=file, line=line, key=key)
+    n = float(h) * float(w) * max(int(channels), 1) * float(bytes_per_value)
+    limit = max_raster_mb()
+    if n > limit * 2 ** 20:
+        raise RasterTooLargeError(
+            f"{what} would be {w} x {h} px x {channels} layer(s), about {n / 2 ** 30:.2f} GiB, above the "
+            f"{limit:g} MiB raster limit; use a smaller window or a coarser resolution, or raise the limit "
+            f"with --max-raster-mb or {MAX_RASTER_ENV}", file=file, line=line, key=key)
+    return int(n)
 
 
 def _check_classes(classes: Sequence[str], n_layers: int) -> tuple[str, ...]:
@@ -194,6 +272,9 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
     where = dict(file=file_for_errors or path, line=line, key=key)
     if not path.is_file():
         raise InputError(f"raster file not found: {path}", **where)
+    size = _png_size(path)
+    if size is not None:
+        check_raster_size(size, n_classes + 1, 1.0, what=f"bitmask {path}", **where)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"cannot decode image {path} (not a PNG?)", **where)
@@ -203,6 +284,15 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
     if n_classes < 8 and np.any(img >> n_classes):
         raise InputError(f"{path} sets bits above the {n_classes} declared classes", **where)
     return decode_bitmask(img, n_classes)
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(H, W) from a PNG's IHDR chunk without decoding it (None when not a PNG)."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
 
 
 def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
@@ -225,6 +315,8 @@ def render_query(map_raster: MapRaster, pose: Pose2D, frame: EgoFrame | None = N
     Pixels that fall outside the map are marked invalid.
     """
     frame = frame or EgoFrame.square(100.0, map_raster.resolution)
+    # float32 layers, their warp and the validity mask
+    check_raster_size(frame.shape, len(map_raster.classes) + 1, 8.0, what="BEV query")
     # query pixel -> map pixel
     map_from_query = pixel_transform(map_raster.frame.pixel_from_world(), pose, frame.pixel_from_ego())
     # Only the map pixels under the query's footprint are converted and warped: a city map

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -294,3 +295,91 @@ def test_geojson_in_wgs84_is_projected_to_metres(tmp_path):
         (tmp_path / "m.geojson").write_text(json.dumps({"type": "Polygon", "coordinates": [
             [[0, 0], [500, 0], [500, 500], [0, 0]]]}))
         read_vector_map(tmp_path / "m.geojson", "geojson", default_class="walkway", wgs84=True)
+
+
+# --- raster-size guard and render-window checks (issue 15) ----------------------------------
+def _square_geojson(tmp_path):
+    p = tmp_path / "square.geojson"
+    p.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}}]}))
+    return p
+
+
+@pytest.mark.parametrize("args, message", [
+    # 20 km x 20 km at 0.5 m/px took 2 min and 18.8 GB; 0.0001 m/px died with _ArrayMemoryError
+    (["--window", "0", "0", "20000", "20000", "--res", "0.5"], "26.83 GiB, above the 2048 MiB raster limit"),
+    (["--res", "0.0001"], "above the 2048 MiB raster limit"),
+    (["--window", "100", "100", "0", "0"], "'--window'.*inverted or empty"),      # rendered 1 x 1 px before
+    (["--window", "0", "0", "0", "100"], "'--window'.*inverted or empty"),
+    (["--window", "500", "500", "600", "600"], "'--window'.*wholly outside the map"),  # empty raster before
+    (["--window", "nan", "0", "100", "100"], "'--window'.*4 finite numbers"),      # traceback before
+    (["--res", "-1"], "'--res'.*positive"), (["--res", "nan"], "'--res'.*positive"),
+    (["--res", "0"], "'--res'.*positive"), (["--res", "inf"], "'--res'.*positive"),
+    (["--max-raster-mb", "-5"], "'--max-raster-mb'.*positive"),
+])
+def test_map_render_refuses_bad_windows_and_huge_rasters_in_one_line(tmp_path, capsys, args, message):
+    import re
+    import tracemalloc
+
+    from bevclassic.cli import main as cli_main
+
+    src = _square_geojson(tmp_path)
+    out = tmp_path / "o" / "m.png"
+    tracemalloc.start()
+    rc = cli_main(["map", "render", str(src), *args, "--out", str(out)])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1 and re.search(message, err), err
+    assert not out.exists() and peak < 50 * 2 ** 20                 # refused before allocating
+
+
+def test_window_partly_outside_the_map_is_rendered_with_a_note(tmp_path, capsys):
+    from bevclassic.cli import main as cli_main
+
+    out = tmp_path / "m.png"
+    assert cli_main(["map", "render", str(_square_geojson(tmp_path)), "--window", "50", "50", "150", "150",
+                     "--out", str(out), "--no-preview"]) == 0
+    assert "75 % of the window lies outside the map" in capsys.readouterr().out
+
+
+def test_raster_limit_is_raised_by_option_or_environment_and_guards_every_allocation(tmp_path, monkeypatch):
+    from bevclassic.raster import (MAX_RASTER_ENV, RasterTooLargeError, read_bitmask_png, render_query,
+                                   set_max_raster_mb, write_bitmask_png)
+
+    vm = read_vector_map(_square_geojson(tmp_path))
+    frame = map_frame_for((0, 0, 500, 500), 0.5)                    # 1000 x 1000 px x 6 classes ~ 18 MB
+    monkeypatch.setenv(MAX_RASTER_ENV, "10")
+    with pytest.raises(RasterTooLargeError, match="above the 10 MiB raster limit"):
+        rasterize(vm, frame)
+    try:
+        set_max_raster_mb(100)                                       # what --max-raster-mb does
+        base = rasterize(vm, frame)
+    finally:
+        set_max_raster_mb(None)
+    # map loading: a PNG is measured from its header before it is decoded
+    png = tmp_path / "big.png"
+    write_bitmask_png(png, base.layers)
+    monkeypatch.setenv(MAX_RASTER_ENV, "1")
+    with pytest.raises(RasterTooLargeError, match="big.png"):
+        read_bitmask_png(png, len(CLASSES))
+    # a BEV query of absurd resolution
+    monkeypatch.delenv(MAX_RASTER_ENV)
+    with pytest.raises(RasterTooLargeError, match="BEV query"):
+        render_query(base, Pose2D(50, 50, 0), EgoFrame.square(100.0, 0.001))
+    monkeypatch.setenv(MAX_RASTER_ENV, "lots")
+    with pytest.raises(InputError, match="BEVCLASSIC_MAX_RASTER_MB"):
+        rasterize(vm, frame)
+
+
+def test_dataset_from_map_checks_res_and_raster_size(tmp_path, capsys):
+    from bevclassic.cli import main as cli_main
+
+    src = _square_geojson(tmp_path)
+    for res, message in (("0", "'--res'.*positive"), ("nan", "'--res'.*positive"),
+                         ("0.0001", "above the 2048 MiB raster limit")):
+        rc = cli_main(["dataset", "from-map", str(src), "--samples", "1", "--res", res,
+                       "--out", str(tmp_path / f"ds{res}")])
+        err = capsys.readouterr().err
+        assert rc == 1 and re.search(message, err), err

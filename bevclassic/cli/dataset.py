@@ -52,6 +52,8 @@ def add_arguments(p):
         sp.add_argument("--seed", type=int, default=0, help="window/pose seed (default 0)")
         sp.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
         sp.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+        sp.add_argument("--max-raster-mb", type=float, default=None, metavar="MB",
+                        help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")
         if sp is not f:
             sp.add_argument("--copy-sensors", action="store_true", help="copy sensor files instead of symlinking")
 
@@ -59,6 +61,11 @@ def add_arguments(p):
 def run(args) -> int:
     from tqdm import tqdm
 
+    from ..raster import set_max_raster_mb
+    from ..vector.rasterize import check_resolution
+
+    set_max_raster_mb(args.max_raster_mb)
+    check_resolution(args.res)
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
         if args.dataset_command == "nuscenes":

@@ -11,7 +11,6 @@ repairs the reader made) and a colour preview ``NAME_preview.png``.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -34,12 +33,21 @@ def add_arguments(p):
     r.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
     r.add_argument("--out", required=True, help="output bitmask PNG (sidecar .json written beside it)")
     r.add_argument("--no-preview", action="store_true", help="do not write the colour preview")
+    r.add_argument("--max-raster-mb", type=float, default=None, metavar="MB",
+                   help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")
 
 
 def run(args) -> int:
-    from ..raster import write_bitmask_png
-    from ..vector import map_frame_for, rasterize, read_vector_map
+    from ..raster import set_max_raster_mb, write_bitmask_png
+    from ..vector import rasterize, read_vector_map
+    from ..vector.rasterize import check_resolution, window_frame
 
+    if args.map_command == "render":
+        # arguments first: a bad --res/--window/--max-raster-mb fails before a big map is read
+        set_max_raster_mb(args.max_raster_mb)
+        check_resolution(args.res)
+        if args.window is not None:
+            window_frame(args.window, args.res)
     vmap = read_vector_map(args.map, args.format)
     if args.map_command == "info":
         print(vmap.summary())
@@ -52,10 +60,7 @@ def run(args) -> int:
         for line in vmap.repairs:
             print(f"repair    {line}")
         return 0
-    if not args.res > 0:
-        print("bevclassic map render: error: --res must be positive", file=sys.stderr)
-        return 2
-    frame = map_frame_for(args.window if args.window else vmap.bounds, args.res)
+    frame = window_frame(args.window if args.window else vmap.bounds, args.res, map_bounds=vmap.bounds)
     t0 = time.process_time()
     raster = rasterize(vmap, frame)
     dt = time.process_time() - t0
@@ -78,6 +83,12 @@ def run(args) -> int:
         print(f"  {c:<14} {int(n):>9} px")
     if vmap.repairs:
         print(f"{len(vmap.repairs)} geometry repair(s) (listed in the sidecar)")
+    mx0, my0, mx1, my1 = vmap.bounds
+    x0, y0, x1, y1 = frame.bounds
+    inside = max(0.0, min(x1, mx1) - max(x0, mx0)) * max(0.0, min(y1, my1) - max(y0, my0))
+    if inside < 0.999 * (x1 - x0) * (y1 - y0):
+        print(f"note: {100 * (1 - inside / ((x1 - x0) * (y1 - y0))):.0f} % of the window lies outside the "
+              f"map's extent [{mx0:.1f}, {my0:.1f}, {mx1:.1f}, {my1:.1f}] (drawn empty)")
     empty = [c for c in vmap.classes_present() if not raster.layer(c).any()]
     if empty:
         print(f"note: {', '.join(empty)} present in the map but not inside this window")

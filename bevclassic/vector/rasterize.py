@@ -28,11 +28,12 @@ import shapely
 from shapely.geometry import LineString, MultiLineString
 from shapely.ops import substring
 
+from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
-from ..raster import CLASSES, BEVRaster, MapRaster, render_query
+from ..raster import CLASSES, BEVRaster, MapRaster, check_raster_size, render_query
 from .model import AreaFeature, LineFeature, VectorMap
 
-__all__ = ["rasterize", "map_frame_for", "render_vector_query", "dashed"]
+__all__ = ["rasterize", "map_frame_for", "window_frame", "check_resolution", "render_vector_query", "dashed"]
 
 _SHIFT = 4
 # drawing happens on a canvas padded by this many pixels, then cropped: OpenCV clips
@@ -64,6 +65,47 @@ def map_frame_for(bounds: Sequence[float], resolution: float, *, margin_m: float
     if snap[3] <= snap[1]:
         snap[3] = snap[1] + r
     return MapFrame(tuple(round(v, 9) for v in snap), r)
+
+
+def check_resolution(resolution, *, key: str = "--res") -> float:
+    """``resolution`` as a positive finite float, else an :class:`InputError` naming ``key``."""
+    try:
+        r = float(resolution)
+    except (TypeError, ValueError):
+        r = float("nan")
+    if not (math.isfinite(r) and r > 0):
+        raise InputError(f"resolution must be a positive number of metres per pixel, got {resolution!r}", key=key)
+    return r
+
+
+def window_frame(window: Sequence[float], resolution: float, *, map_bounds: Sequence[float] | None = None,
+                 key: str = "--window") -> MapFrame:
+    """The canvas of a user's render window: checked, then snapped by :func:`map_frame_for`.
+
+    Raises
+    ------
+    InputError
+        A resolution that is not positive and finite; a window that is not 4 finite numbers,
+        is inverted (x1 <= x0 or y1 <= y0, which includes zero size), or (with
+        ``map_bounds``) lies wholly outside the map.
+    """
+    res = check_resolution(resolution)
+    try:
+        w = [float(v) for v in window]
+    except (TypeError, ValueError):
+        w = []
+    if len(w) != 4 or not all(math.isfinite(v) for v in w):
+        raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1, got {list(window)}", key=key)
+    x0, y0, x1, y1 = w
+    if not (x1 > x0 and y1 > y0):
+        raise InputError(f"window [{x0:g}, {y0:g}, {x1:g}, {y1:g}] is inverted or empty: "
+                         "need x1 > x0 and y1 > y0", key=key)
+    if map_bounds is not None:
+        mx0, my0, mx1, my1 = (float(v) for v in map_bounds)
+        if x1 <= mx0 or x0 >= mx1 or y1 <= my0 or y0 >= my1:
+            raise InputError(f"window [{x0:g}, {y0:g}, {x1:g}, {y1:g}] lies wholly outside the map "
+                             f"(bounds [{mx0:.1f}, {my0:.1f}, {mx1:.1f}, {my1:.1f}])", key=key)
+    return map_frame_for(w, res)
 
 
 def dashed(line: LineString, dash_m: tuple[float, float]) -> MultiLineString:
@@ -143,6 +185,9 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
     """
     h, w = frame.shape
     res = frame.resolution
+    # uint8 canvas, bool copy and the stacked result per class
+    check_raster_size((h + 2 * _PAD, w + 2 * _PAD), len(classes), 3.0,
+                      what=f"map raster of {list(frame.bounds)} at {res} m/px", file=vmap.source or None)
     masks = {c: np.zeros((h + 2 * _PAD, w + 2 * _PAD), np.uint8) for c in classes}
     x0, y0, x1, y1 = frame.bounds
     pad = 2 * res
