@@ -195,3 +195,11 @@ def test_cli_info_render_and_from_map_take_osm(tmp_path, capsys):
     assert len(ds) == 2
     map_side = json.loads((ds_dir / ds.samples[0].map).with_suffix(".json").read_text())
     assert map_side["projection"]["name"] == side["projection"]["name"]
+
+
+def test_cli_format_choices_are_the_readers():
+    from bevclassic.cli.dataset import MAP_FORMATS as DS
+    from bevclassic.cli.map import MAP_FORMATS
+    from bevclassic.vector.io import READERS
+
+    assert MAP_FORMATS == DS == tuple(READERS)
