@@ -22,7 +22,7 @@ __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
     "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
     "RasterTooLargeError", "check_raster_size", "max_raster_mb", "set_max_raster_mb", "MAX_RASTER_ENV",
-    "DEFAULT_MAX_RASTER_MB",
+    "DEFAULT_MAX_RASTER_MB", "positive_finite",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.
@@ -48,14 +48,20 @@ class RasterTooLargeError(InputError):
     """A raster that the user's window / resolution / file asks for exceeds the size limit."""
 
 
-def _valid_limit(v, where: str) -> float:
+def positive_finite(value, *, what: str, key: str | None = None) -> float:
+    """``value`` as a positive finite float, else an :class:`InputError` naming ``key``
+    ("{what} must be a positive number, got ...")."""
     try:
-        mb = float(v)
+        v = float(value)
     except (TypeError, ValueError):
-        mb = float("nan")
-    if not (math.isfinite(mb) and mb > 0):
-        raise InputError(f"the raster-size limit must be a positive number of MiB, got {v!r}", key=where)
-    return mb
+        v = float("nan")
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"{what} must be a positive number, got {value!r}", key=key)
+    return v
+
+
+def _valid_limit(v, where: str) -> float:
+    return positive_finite(v, what="the raster-size limit (MiB)", key=where)
 
 
 def set_max_raster_mb(mb: float | None) -> None:
@@ -177,6 +183,7 @@ class BEVRaster:
         if shape is None:
             fh, fl = self.frame.extent_m
             shape = (int(round(fh / resolution)), int(round(fl / resolution)))
+        check_raster_size(shape, len(self.classes) + 1, 8.0, what=f"BEV query resampled to {resolution} m/px")
         dst = EgoFrame(shape, resolution)
         m = pixel_transform(dst.pixel_from_ego(), Pose2D.identity(), self.frame.pixel_from_ego())
         layers = warp_layers(self.layers, m, dst.shape, interpolation="linear")

@@ -30,7 +30,7 @@ from shapely.ops import substring
 
 from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
-from ..raster import CLASSES, BEVRaster, MapRaster, check_raster_size, render_query
+from ..raster import CLASSES, BEVRaster, MapRaster, check_raster_size, positive_finite, render_query
 from .model import AreaFeature, LineFeature, VectorMap
 
 __all__ = ["rasterize", "map_frame_for", "window_frame", "check_resolution", "render_vector_query", "dashed"]
@@ -69,13 +69,7 @@ def map_frame_for(bounds: Sequence[float], resolution: float, *, margin_m: float
 
 def check_resolution(resolution, *, key: str = "--res") -> float:
     """``resolution`` as a positive finite float, else an :class:`InputError` naming ``key``."""
-    try:
-        r = float(resolution)
-    except (TypeError, ValueError):
-        r = float("nan")
-    if not (math.isfinite(r) and r > 0):
-        raise InputError(f"resolution must be a positive number of metres per pixel, got {resolution!r}", key=key)
-    return r
+    return positive_finite(resolution, what="resolution (metres per pixel)", key=key)
 
 
 def window_frame(window: Sequence[float], resolution: float, *, map_bounds: Sequence[float] | None = None,
