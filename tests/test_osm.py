@@ -37,8 +37,11 @@ def _extract(tmp_path, name="town.osm") -> Path:
              9: (40, 52), 10: (40, 68),                         # footway=crossing over the primary
              11: (200, 0), 12: (220, 0), 13: (220, 30), 14: (200, 30),   # surface parking
              15: (300, 0), 16: (320, 0), 17: (320, 30),         # underground parking
-             18: (0, 200), 19: (100, 200)}                      # track
-    tags = {2: {"highway": "crossing", "crossing": "zebra"}, 3: {"highway": "stop"}}
+             18: (0, 200), 19: (100, 200),                      # track
+             20: (30, 0), 21: (30, -40),                        # T junction with a signal on it
+             22: (70, 60)}                                      # signal-controlled crossing
+    tags = {2: {"highway": "crossing", "crossing": "zebra"}, 3: {"highway": "stop"},
+            20: {"highway": "traffic_signals"}, 22: {"highway": "traffic_signals", "crossing": "traffic_signals"}}
     lines = ["<?xml version='1.0' encoding='UTF-8'?>", "<osm version='0.6' generator='test'>"]
     for i, (x, y) in nodes.items():
         lat, lon = _ll(x, y)
@@ -49,13 +52,14 @@ def _extract(tmp_path, name="town.osm") -> Path:
         nd = "".join(f"<nd ref='{r}'/>" for r in refs)
         t = "".join(f"<tag k='{k.replace('__', ':')}' v='{v}'/>" for k, v in kv.items())
         lines.append(f"  <way id='{wid}' version='1'>{nd}{t}</way>")
-    way(100, [1, 2, 3, 4], highway="residential", lanes="2", width="7", sidewalk="both")
-    way(101, [5, 6], highway="primary", oneway="yes")
+    way(100, [1, 20, 2, 3, 4], highway="residential", lanes="2", width="7", sidewalk="both")
+    way(101, [5, 22, 6], highway="primary", oneway="yes")
     way(102, [7, 8], highway="footway")
     way(103, [9, 10], highway="footway", footway="crossing", crossing="marked")
     way(104, [11, 12, 13, 14, 11], amenity="parking", parking="surface")
     way(105, [15, 16, 17, 15], amenity="parking", parking="underground")
     way(106, [18, 19], highway="track")
+    way(107, [20, 21], highway="service")
     lines.append("</osm>")
     p = tmp_path / name
     p.write_text("\n".join(lines) + "\n")
@@ -70,8 +74,9 @@ def test_osm_tags_become_classes_at_their_physical_size(tmp_path):
     vm = read_vector_map(_extract(tmp_path), "osm", projection=PROJ)
     assert vm.frame == f"osm:{PROJ.name}" and vm.projection == PROJ
     c = vm.count()
-    assert c == {"drivable_area": 2, "ped_crossing": 2, "walkway": 3, "stop_line": 1, "carpark_area": 1,
+    assert c == {"drivable_area": 3, "ped_crossing": 3, "walkway": 3, "stop_line": 2, "carpark_area": 1,
                  "divider": 1}
+    assert any("signals nodes on a junction" in n for n in vm.notes)   # the T junction at x 30
     street = _local(vm, next(f.geometry for f in vm.features if f.id == "way 100"))
     # 100 m x 7 m (width tag) with round ends: 700 + pi 3.5^2
     assert street.area == pytest.approx(700 + np.pi * 3.5 ** 2, rel=2e-3)
@@ -90,10 +95,16 @@ def test_osm_tags_become_classes_at_their_physical_size(tmp_path):
     cw = _local(vm, next(f.geometry for f in vm.features if f.id == "way 103"))
     assert cw.bounds == pytest.approx((38.5, 57.9, 41.5, 62.1), abs=0.02)
     # stop node at x 80, nearer the east end: traffic moves east, the line spans the right (south) half
-    stop = next(f for f in vm.features if f.cls == "stop_line")
+    stop = next(f for f in vm.features if f.id == "node 3.stop")
     xy = np.asarray(stop.geometry.coords) - BASE
     assert stop.width_m == 0.5 and xy[:, 0] == pytest.approx([80, 80], abs=0.01)
     assert sorted(xy[:, 1]) == pytest.approx([-3.5, 0.0], abs=0.01)
+    # the signal-controlled crossing on the one-way primary: a zebra band and a full-width stop line
+    sig = next(f for f in vm.features if f.id == "node 22.stop")
+    xy = np.asarray(sig.geometry.coords) - BASE
+    assert xy[:, 0] == pytest.approx([70, 70], abs=0.01) and sorted(xy[:, 1]) == pytest.approx([57.9, 62.1], abs=0.01)
+    assert _local(vm, next(f.geometry for f in vm.features if f.id == "node 22")).bounds == \
+        pytest.approx((68.5, 57.65, 71.5, 62.35), abs=0.02)
     # the inferred centre line: two-way, lanes=2; the one-way primary gets none
     div = next(f for f in vm.features if f.cls == "divider")
     assert div.id == "way 100.centre" and div.dash_m == (3.0, 6.0)
@@ -101,8 +112,8 @@ def test_osm_tags_become_classes_at_their_physical_size(tmp_path):
     assert park.area == pytest.approx(600.0, rel=1e-3)          # the underground one is skipped
     # lanes for pose sampling: right-hand lane centres both ways on the street, the one-way as drawn
     lanes = [np.asarray(ln.coords) - BASE for ln in vm.lanes]
-    east = [ln for ln in lanes if ln[-1, 0] > ln[0, 0] and abs(ln[0, 1]) < 10]
-    west = [ln for ln in lanes if ln[-1, 0] < ln[0, 0] and abs(ln[0, 1]) < 10]
+    east = [ln for ln in lanes if ln[-1, 0] > ln[0, 0] + 50 and np.abs(ln[:, 1]).max() < 10]
+    west = [ln for ln in lanes if ln[-1, 0] < ln[0, 0] - 50 and np.abs(ln[:, 1]).max() < 10]
     assert len(east) == len(west) == 1
     assert east[0][:, 1] == pytest.approx(-1.75, abs=0.01) and west[0][:, 1] == pytest.approx(1.75, abs=0.01)
     assert any("highway=track" in n for n in vm.notes)

@@ -73,7 +73,9 @@ def guess_format(path: str | Path) -> str:
     name = path.name.lower()
     if name.endswith(".osm"):
         return "lanelet2" if path.is_file() and _is_lanelet2_xml(path) else "osm"
-    if name.endswith((".osm.bz2", ".osm.gz", ".osm.pbf", ".pbf")):
+    from .osm import OSM_SUFFIXES
+
+    if name.endswith(OSM_SUFFIXES):
         return "osm"
     if path.name.startswith("log_map_archive_"):
         return "av2"

@@ -198,7 +198,7 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     walks: list[tuple[str, np.ndarray, float]] = []        # (id, lonlat, width)
     crossings_w: list[tuple[str, np.ndarray]] = []          # footway=crossing ways
     areas: list[tuple[str, str, object]] = []              # (id, class, shapely lon/lat geometry)
-    special: dict[int, tuple[str, dict]] = {}               # node id -> (kind, tags)
+    special: dict[int, tuple[tuple[str, ...], dict]] = {}   # node id -> (kinds, tags)
     wkb = osmium.geom.WKBFactory()
     keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
     try:
@@ -209,13 +209,17 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
             tags = o.tags
             if o.is_node():
                 hw = tags.get("highway")
-                if hw == "crossing" or ("crossing" in tags and hw != "traffic_signals"):
+                kinds = []
+                if hw == "crossing" or "crossing" in tags:
                     if tags.get("crossing") in _NO_PAINT:
                         note("unmarked crossing nodes")
                     else:
-                        special[o.id] = ("crossing", dict(tags))
-                elif hw == "stop" or (hw == "traffic_signals" and signal_stop_lines):
-                    special[o.id] = ("stop" if hw == "stop" else "signals", dict(tags))
+                        kinds.append("crossing")
+                # a signal-controlled crossing (highway=traffic_signals + crossing=*) is both
+                if hw == "stop" or (hw == "traffic_signals" and signal_stop_lines):
+                    kinds.append("stop" if hw == "stop" else "signals")
+                if kinds:
+                    special[o.id] = (tuple(kinds), dict(tags))
                 continue
             if o.is_area():
                 cls = _area_class(tags)
@@ -234,7 +238,9 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
             if hw is None:
                 continue
             if tags.get("area") == "yes":
-                continue                                     # drawn from its area
+                if hw not in ("pedestrian", "footway"):
+                    note(f"highway={hw} areas")
+                continue                                     # walkway areas come from the area pass
             pts = [(n.lon, n.lat, n.ref) for n in o.nodes if n.location.valid()]
             if len(pts) < len(o.nodes):
                 note("way nodes without a location (outside the extract)", len(o.nodes) - len(pts))
@@ -398,16 +404,14 @@ def _node_features(roads, special, note, src, repairs, right):
             r = roads[road_of[j]]
             where.setdefault(int(refs[j]), []).append((r, int(j - start[road_of[j]])))
     out = []
-    for nid, (kind, tags) in special.items():
+    for nid, (kinds, tags) in special.items():
         on = where.get(nid)
         if not on:
-            note(f"{kind} nodes on no road")
+            for kind in kinds:
+                note(f"{kind} nodes on no road")
             continue
         # the way that runs through the node (not one that ends there), else any
         interior = [(r, k) for r, k in on if 0 < k < len(r.refs) - 1]
-        if kind != "crossing" and (len(interior) > 1 or len(on) > 2):
-            note(f"{kind} nodes on a junction (no approach side)")
-            continue
         r, k = (interior or on)[0]
         xy = r.xy
         p = xy[k]
@@ -418,13 +422,19 @@ def _node_features(roads, special, note, src, repairs, right):
         t = d / n
         left = np.array([-t[1], t[0]])
         nid_s = f"node {nid}"
-        if kind == "crossing":
+        if "crossing" in kinds:
             half = r.width / 2 + 0.25
             a, b = CROSSING_DEPTH_M / 2 * t, half * left
             ring = [p - a - b, p + a - b, p + a + b, p - a + b]
             f = make_area(ring, id=nid_s, cls="ped_crossing", source=src, repairs=repairs)
             if f is not None:
                 out.append(f)
+        kind = next((q for q in kinds if q != "crossing"), None)
+        if kind is None:
+            continue
+        # road arms meeting at the node: 2 for a way running through it, 1 for a way ending there
+        if 2 * len(interior) + (len(on) - len(interior)) >= 3:
+            note(f"{kind} nodes on a junction (no approach side)")
             continue
         # approach direction along the way: +1 = vehicles move with the way's node order
         dirn = {"forward": 1, "backward": -1}.get(tags.get("direction") or tags.get("traffic_signals:direction")
@@ -435,12 +445,6 @@ def _node_features(roads, special, note, src, repairs, right):
         side = np.array([-move[1], move[0]]) * right         # left of travel x -1: the right-hand side
         half = r.width / 2
         ends = [p - half * side, p + half * side] if r.oneway else [p, p + half * side]
-        out.append(make_line(ends, id=nid_s, cls="stop_line", width_m=LINE_WIDTH_M["stop_line"], source=src))
+        out.append(make_line(ends, id=f"{nid_s}.stop", cls="stop_line", width_m=LINE_WIDTH_M["stop_line"], source=src))
     return out
-
-
-def is_osm_path(path: str | Path) -> bool:
-    """True for the file endings this reader takes."""
-    name = Path(path).name.lower()
-    return any(name.endswith(s) for s in OSM_SUFFIXES)
 
