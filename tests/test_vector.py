@@ -383,3 +383,4 @@ def test_dataset_from_map_checks_res_and_raster_size(tmp_path, capsys):
                        "--out", str(tmp_path / f"ds{res}")])
         err = capsys.readouterr().err
         assert rc == 1 and re.search(message, err), err
+        assert not (tmp_path / f"ds{res}").exists()                 # nothing half-written to trust

@@ -23,7 +23,7 @@ from typing import Callable
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..geometry import EgoFrame
 from ..protocol import perturbed_window, sample_rng
-from ..raster import CLASSES
+from ..raster import CLASSES, check_raster_size, positive_finite
 from ..vector.model import VectorMap
 from .common import BuildSummary, MapStore, RoadSampler, poses_back_along, sample_road_pose
 
@@ -59,6 +59,12 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
         raise ValueError(f"frames must be a positive integer, got {frames!r}")
     lv = for_context(level)  # validates the name
+    # refuse an impossible raster before anything is written (a re-run must not find a torn dataset)
+    for size_m, what, layers, peak in ((window_m, "search window", len(CLASSES), 3.0),
+                                       (query_m, "BEV query", len(CLASSES) + 1, 8.0)):
+        n = int(round(positive_finite(size_m, what=what) / positive_finite(resolution, what="resolution")))
+        check_raster_size((n, n), layers, peak, what=f"{size_m:g} m {what} at {resolution:g} m/px",
+                          file=vmap.source or None)
     out = Path(out)
     name = name or (Path(vmap.source).stem if vmap.source else "map")
     qframe = EgoFrame.square(query_m, resolution)
