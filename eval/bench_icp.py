@@ -60,7 +60,7 @@ def run(towns, per_town: int, frames: int, step_m: float = 5.0):
     from bevclassic.lidar.icp import place_sweeps
     from bevclassic.localizer import Localizer
     from bevclassic.presets import resolve
-    from bevclassic.protocol import perturbed_window
+    from bevclassic.synth.search_window import perturbed_window
     from bevclassic.synth import make_town
     from bevclassic.synth.poses import OdometryNoise, odometry_rel_poses, sample_drive_pose, trajectory_back
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -12,7 +13,6 @@ from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
 from bevclassic.raster import CLASSES
 from bevclassic.vector import (VectorMap, make_area, make_line, map_frame_for, rasterize,
                                read_vector_map, render_vector_query)
-from bevclassic.vector.lanelet2 import LocalTangentPlane
 
 
 # --- model ------------------------------------------------------------------------------
@@ -215,15 +215,6 @@ def _osm(tmp_path, lat0=49.0, lon0=8.4):
     return p
 
 
-def test_local_tangent_plane_is_metric():
-    tp = LocalTangentPlane(49.0, 8.4)
-    # WGS84 at 49 N: 0.01 deg of latitude is 1112.1 m, 0.01 deg of longitude 731.7 m
-    en = tp.forward(np.array([49.0, 49.01, 49.0]), np.array([8.4, 8.4, 8.41]))
-    assert np.allclose(en[0], 0, atol=1e-6)
-    assert en[1, 1] == pytest.approx(1112.1, abs=0.3) and abs(en[1, 0]) < 1e-3
-    assert en[2, 0] == pytest.approx(731.7, abs=0.3)
-
-
 def test_lanelet2_reader_classes_and_geometry(tmp_path):
     vm = read_vector_map(_osm(tmp_path))
     c = vm.count()
@@ -234,7 +225,7 @@ def test_lanelet2_reader_classes_and_geometry(tmp_path):
     assert park.area == pytest.approx(600.0, rel=0.01)
     assert vm.of_class("divider")[0].dash_m == (3.0, 6.0)
     assert len(vm.lanes) == 1 and vm.lanes[0].length == pytest.approx(100.0, rel=0.01)
-    assert vm.frame.startswith("lanelet2:enu(")
+    assert vm.frame.startswith("lanelet2:utm32N-(") and vm.projection.zone == 32
 
 
 def test_lanelet2_missing_node_and_bad_xml(tmp_path):
@@ -293,11 +284,103 @@ def test_geojson_in_wgs84_is_projected_to_metres(tmp_path):
     ring = [[8.4, 49.0], [8.401, 49.0], [8.401, 49.001], [8.4, 49.001], [8.4, 49.0]]
     p = tmp_path / "square_walkway.geojson"
     p.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
-    vm = read_vector_map(p, "geojson", wgs84=True)
-    x0, y0, x1, y1 = vm.bounds
-    assert x1 - x0 == pytest.approx(73.2, abs=0.2) and y1 - y0 == pytest.approx(111.2, abs=0.2)
-    assert "enu(" in vm.frame
+    for kw in ({"wgs84": True}, {}):           # explicit, and recognised by its coordinate ranges
+        vm = read_vector_map(p, "geojson", **kw)
+        # (the UTM 32N grid is turned by 0.45 deg at 8.4 E, so compare side lengths, not the box)
+        ext = np.asarray(vm.features[0].geometry.exterior.coords)
+        sides = sorted(np.round(np.linalg.norm(np.diff(ext, axis=0), axis=1), 1))
+        assert sides[0] == pytest.approx(73.2, abs=0.2) and sides[-1] == pytest.approx(111.2, abs=0.2)
+        assert ":utm32N-(" in vm.frame
     with pytest.raises(InputError, match="not longitude/latitude"):
         (tmp_path / "m.geojson").write_text(json.dumps({"type": "Polygon", "coordinates": [
             [[0, 0], [500, 0], [500, 500], [0, 0]]]}))
         read_vector_map(tmp_path / "m.geojson", "geojson", default_class="walkway", wgs84=True)
+
+
+# --- raster-size guard and render-window checks (issue 15) ----------------------------------
+def _square_geojson(tmp_path):
+    p = tmp_path / "square.geojson"
+    p.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}}]}))
+    return p
+
+
+@pytest.mark.parametrize("args, message", [
+    # 20 km x 20 km at 0.5 m/px took 2 min and 18.8 GB; 0.0001 m/px died with _ArrayMemoryError
+    (["--window", "0", "0", "20000", "20000", "--res", "0.5"], "26.83 GiB, above the 2048 MiB raster limit"),
+    (["--res", "0.0001"], "above the 2048 MiB raster limit"),
+    (["--window", "100", "100", "0", "0"], "'--window'.*inverted or empty"),      # rendered 1 x 1 px before
+    (["--window", "0", "0", "0", "100"], "'--window'.*inverted or empty"),
+    (["--window", "500", "500", "600", "600"], "'--window'.*wholly outside the map"),  # empty raster before
+    (["--window", "nan", "0", "100", "100"], "'--window'.*4 finite numbers"),      # traceback before
+    (["--res", "-1"], "'--res'.*positive"), (["--res", "nan"], "'--res'.*positive"),
+    (["--res", "0"], "'--res'.*positive"), (["--res", "inf"], "'--res'.*positive"),
+    (["--max-raster-mb", "-5"], "'--max-raster-mb'.*positive"),
+])
+def test_map_render_refuses_bad_windows_and_huge_rasters_in_one_line(tmp_path, capsys, args, message):
+    import re
+    import tracemalloc
+
+    from bevclassic.cli import main as cli_main
+
+    src = _square_geojson(tmp_path)
+    out = tmp_path / "o" / "m.png"
+    tracemalloc.start()
+    rc = cli_main(["map", "render", str(src), *args, "--out", str(out)])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1 and re.search(message, err), err
+    assert not out.exists() and peak < 50 * 2 ** 20                 # refused before allocating
+
+
+def test_window_partly_outside_the_map_is_rendered_with_a_note(tmp_path, capsys):
+    from bevclassic.cli import main as cli_main
+
+    out = tmp_path / "m.png"
+    assert cli_main(["map", "render", str(_square_geojson(tmp_path)), "--window", "50", "50", "150", "150",
+                     "--out", str(out), "--no-preview"]) == 0
+    assert "75 % of the window lies outside the map" in capsys.readouterr().out
+
+
+def test_raster_limit_is_raised_by_option_or_environment_and_guards_every_allocation(tmp_path, monkeypatch):
+    from bevclassic.raster import (MAX_RASTER_ENV, RasterTooLargeError, read_bitmask_png, render_query,
+                                   set_max_raster_mb, write_bitmask_png)
+
+    vm = read_vector_map(_square_geojson(tmp_path))
+    frame = map_frame_for((0, 0, 500, 500), 0.5)                    # 1000 x 1000 px x 6 classes ~ 18 MB
+    monkeypatch.setenv(MAX_RASTER_ENV, "10")
+    with pytest.raises(RasterTooLargeError, match="above the 10 MiB raster limit"):
+        rasterize(vm, frame)
+    try:
+        set_max_raster_mb(100)                                       # what --max-raster-mb does
+        base = rasterize(vm, frame)
+    finally:
+        set_max_raster_mb(None)
+    # map loading: a PNG is measured from its header before it is decoded
+    png = tmp_path / "big.png"
+    write_bitmask_png(png, base.layers)
+    monkeypatch.setenv(MAX_RASTER_ENV, "1")
+    with pytest.raises(RasterTooLargeError, match="big.png"):
+        read_bitmask_png(png, len(CLASSES))
+    # a BEV query of absurd resolution
+    monkeypatch.delenv(MAX_RASTER_ENV)
+    with pytest.raises(RasterTooLargeError, match="BEV query"):
+        render_query(base, Pose2D(50, 50, 0), EgoFrame.square(100.0, 0.001))
+    monkeypatch.setenv(MAX_RASTER_ENV, "lots")
+    with pytest.raises(InputError, match="BEVCLASSIC_MAX_RASTER_MB"):
+        rasterize(vm, frame)
+
+
+def test_dataset_from_map_checks_res_and_raster_size(tmp_path, capsys):
+    from bevclassic.cli import main as cli_main
+
+    src = _square_geojson(tmp_path)
+    for res, message in (("0", "'--res'.*positive"), ("nan", "'--res'.*positive"),
+                         ("0.0001", "above the 2048 MiB raster limit")):
+        rc = cli_main(["dataset", "from-map", str(src), "--samples", "1", "--res", res,
+                       "--out", str(tmp_path / f"ds{res}")])
+        err = capsys.readouterr().err
+        assert rc == 1 and re.search(message, err), err
+        assert not (tmp_path / f"ds{res}").exists()                 # nothing half-written to trust

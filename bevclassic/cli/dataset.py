@@ -1,7 +1,7 @@
 """``bevclassic dataset``: build format-v1 datasets from real data.
 
     bevclassic dataset nuscenes --dataroot DIR --version v1.0-trainval --split val --out DIR
-    bevclassic dataset from-map MAP --format nuscenes|geojson|av2|lanelet2 --samples N \\
+    bevclassic dataset from-map MAP --format nuscenes|geojson|av2|lanelet2|osm --samples N \\
         --level clean|noisy|hard --out DIR
     bevclassic dataset av2 LOGDIR --out DIR
 """
@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import sys
 import time
+
+#: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
+MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
 
 
 def add_arguments(p):
@@ -28,7 +31,7 @@ def add_arguments(p):
 
     f = sub.add_parser("from-map", help="ground-truth queries on a vector map (paper's GT-segmentation protocol)")
     f.add_argument("map", help="vector map file")
-    f.add_argument("--format", choices=("nuscenes", "geojson", "av2", "lanelet2"), default=None,
+    f.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
     f.add_argument("--samples", type=int, required=True, help="number of samples")
     f.add_argument("--level", choices=("clean", "noisy", "hard"), default="clean",
@@ -49,6 +52,8 @@ def add_arguments(p):
         sp.add_argument("--seed", type=int, default=0, help="window/pose seed (default 0)")
         sp.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
         sp.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+        sp.add_argument("--max-raster-mb", type=float, default=None, metavar="MB",
+                        help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")
         if sp is not f:
             sp.add_argument("--copy-sensors", action="store_true", help="copy sensor files instead of symlinking")
 
@@ -56,6 +61,11 @@ def add_arguments(p):
 def run(args) -> int:
     from tqdm import tqdm
 
+    from ..raster import set_max_raster_mb
+    from ..vector.rasterize import check_resolution
+
+    set_max_raster_mb(args.max_raster_mb)
+    check_resolution(args.res)
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
         if args.dataset_command == "nuscenes":

@@ -1,7 +1,7 @@
 """``bevclassic map``: read vector maps and render them to base-map rasters.
 
     bevclassic map info MAP [--format F]
-    bevclassic map render MAP --format nuscenes|geojson|av2|lanelet2 \\
+    bevclassic map render MAP --format nuscenes|geojson|av2|lanelet2|osm \\
         [--window x0 y0 x1 y1] --res 0.5 --out maps/NAME.png [--no-preview]
 
 ``render`` writes the bitmask PNG (dataset format v1 base map), its georeference
@@ -11,36 +11,47 @@ repairs the reader made) and a colour preview ``NAME_preview.png``.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
 from .._io import check_out_file
+
+#: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
+MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
 
 
 def add_arguments(p):
     sub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     info = sub.add_parser("info", help="summarise a vector map (classes, extent, repairs)")
     info.add_argument("map", help="vector map file")
-    info.add_argument("--format", choices=("nuscenes", "geojson", "av2", "lanelet2"), default=None,
+    info.add_argument("--format", choices=MAP_FORMATS, default=None,
                       help="map format (default: guessed from the file)")
     r = sub.add_parser("render", help="render a vector map (or a window of it) to a base-map PNG")
     r.add_argument("map", help="vector map file")
-    r.add_argument("--format", choices=("nuscenes", "geojson", "av2", "lanelet2"), default=None,
+    r.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
     r.add_argument("--window", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), default=None,
                    help="world window in metres (default: the whole map)")
     r.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
     r.add_argument("--out", required=True, help="output bitmask PNG (sidecar .json written beside it)")
     r.add_argument("--no-preview", action="store_true", help="do not write the colour preview")
+    r.add_argument("--max-raster-mb", type=float, default=None, metavar="MB",
+                   help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")
 
 
 def run(args) -> int:
     if args.map_command == "render":  # before any work: --out must be a writable file path
         check_out_file(args.out)
-    from ..raster import write_bitmask_png
-    from ..vector import map_frame_for, rasterize, read_vector_map
+    from ..raster import set_max_raster_mb, write_bitmask_png
+    from ..vector import rasterize, read_vector_map
+    from ..vector.rasterize import check_resolution, window_frame
 
+    if args.map_command == "render":
+        # arguments first: a bad --res/--window/--max-raster-mb fails before a big map is read
+        set_max_raster_mb(args.max_raster_mb)
+        check_resolution(args.res)
+        if args.window is not None:
+            window_frame(args.window, args.res)
     vmap = read_vector_map(args.map, args.format)
     if args.map_command == "info":
         print(vmap.summary())
@@ -53,10 +64,7 @@ def run(args) -> int:
         for line in vmap.repairs:
             print(f"repair    {line}")
         return 0
-    if not args.res > 0:
-        print("bevclassic map render: error: --res must be positive", file=sys.stderr)
-        return 2
-    frame = map_frame_for(args.window if args.window else vmap.bounds, args.res)
+    frame = window_frame(args.window if args.window else vmap.bounds, args.res, map_bounds=vmap.bounds)
     t0 = time.process_time()
     raster = rasterize(vmap, frame)
     dt = time.process_time() - t0
@@ -64,6 +72,8 @@ def run(args) -> int:
     write_bitmask_png(out, raster.layers)
     side = {"resolution_m": frame.resolution, "bounds": list(frame.bounds), "classes": list(raster.classes),
             "frame": vmap.frame, "source": str(args.map), "repairs": list(vmap.repairs)}
+    if vmap.projection is not None:
+        side["projection"] = vmap.projection.to_json()
     out.with_suffix(".json").write_text(json.dumps(side, indent=1) + "\n")
     h, w = frame.shape
     print(f"wrote {out} ({w} x {h} px at {frame.resolution} m/px, bounds {list(frame.bounds)}) "
@@ -77,6 +87,12 @@ def run(args) -> int:
         print(f"  {c:<14} {int(n):>9} px")
     if vmap.repairs:
         print(f"{len(vmap.repairs)} geometry repair(s) (listed in the sidecar)")
+    mx0, my0, mx1, my1 = vmap.bounds
+    x0, y0, x1, y1 = frame.bounds
+    inside = max(0.0, min(x1, mx1) - max(x0, mx0)) * max(0.0, min(y1, my1) - max(y0, my0))
+    if inside < 0.999 * (x1 - x0) * (y1 - y0):
+        print(f"note: {100 * (1 - inside / ((x1 - x0) * (y1 - y0))):.0f} % of the window lies outside the "
+              f"map's extent [{mx0:.1f}, {my0:.1f}, {mx1:.1f}, {my1:.1f}] (drawn empty)")
     empty = [c for c in vmap.classes_present() if not raster.layer(c).any()]
     if empty:
         print(f"note: {', '.join(empty)} present in the map but not inside this window")
