@@ -20,21 +20,18 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "wr
 
 DEFAULT_PRESET = "fast"
 
-# Candidate selection (eval/results/pipeline_topk.md). Keeping the most *confident* of several
-# aligned cells lost a third of the hard-level Recall@1 m hits (50 samples: 36% -> 24%): the
-# aligner's confidence is not comparable across blocks. ``fast`` aligns up to 3 distinct cells
-# only when the coarse margin is below 0.05 and keeps a lower-ranked one only when the query's
-# placement NCC there beats the first by more than 0.025 (held-out, 300/level: R@1m 96.3 -> 97.0
-# clean, 88.0 -> 88.3 noisy, 59.0 -> 59.0 hard; a small gain). The other presets align the top
-# cell only (not measured with this selection).
-_FAST_SELECTION = {"top_k": 3, "top_k_margin": 0.05, "select": "ncc", "select_min_gain": 0.025}
-
+# The fine stage of ``fast`` (eval/results/fine.md, fine_notes.md): the coarse pose's own basin
+# stays the answer unless another hypothesis of the 3x3 block beats it at the 0.5 m level by more
+# than ``seed_margin`` NCC, and only the top cell is aligned. A lower-ranked cell (``top_k`` 3,
+# ``select: ncc``) or a flipped / slid basin of the block winning by a small margin lost correct
+# coarse answers and never won one back on the tuning seeds (0-99); the margin is safe anywhere
+# in 0.01-1 there. The alignment of up to 3 cells is still available (``top_k``, ``select``).
 PRESETS: dict[str, dict] = {
     "fast": {
         "segmenter": {"name": "query", "options": {}},
         "retriever": {"name": "pyramid", "options": {}},
-        "aligner": {"name": "correlation", "options": {}},
-        "frames": 1, **_FAST_SELECTION,
+        "aligner": {"name": "correlation", "options": {"seed_margin": 0.03}},
+        "frames": 1, "top_k": 1,
     },
     "accurate": {
         "segmenter": {"name": "query", "options": {}},
@@ -75,8 +72,8 @@ PRESETS: dict[str, dict] = {
 }
 
 DESCRIPTIONS: dict[str, str] = {
-    "fast": "the default: coarse-to-fine pyramid retrieval + correlation alignment (a 2nd/3rd cell "
-            "only when the coarse margin is small)",
+    "fast": "the default: coarse-to-fine pyramid retrieval + correlation alignment that keeps the "
+            "coarse pose's basin unless another clearly wins",
     "accurate": "exhaustive FFT retrieval (accuracy ceiling) + correlation then ECC refinement",
     "paper-orb": "the paper's classical baseline: ORB features + RANSAC in the 3x3 block",
     "paper-sift": "the paper's classical baseline: SIFT features + RANSAC in the 3x3 block",

@@ -149,6 +149,7 @@ def test_unknown_config_key_raises(name):
 @pytest.mark.parametrize("name,options,match", [
     ("correlation", {"resolutions": [2.0, 1.0], "heading_steps_deg": [3.0]}, "heading_steps_deg"),
     ("correlation", {"refine_variance": "sometimes"}, "refine_variance"),
+    ("correlation", {"seed_margin": -0.1}, "seed_margin"),
     ("orb", {"model": "affine"}, "model"),
     ("sift", {"ratio": 1.5}, "ratio"),
     ("ecc", {"gauss_filter": 4}, "gauss_filter"),
@@ -260,3 +261,35 @@ def test_shared_variance_ncc_matches_masked_ncc_for_one_mask():
     exact = masked_ncc(spec, t, masks)
     shared = masked_ncc_shared_var(spec, t, masks, map_variance(spec, mask))
     np.testing.assert_allclose(shared, exact, atol=1e-4)
+
+
+def test_coarse_pose_basin_is_kept_unless_beaten_by_the_margin():
+    """The seed's basin (flag True) stays the answer against a flipped or slid state that
+    scores higher by less than ``seed_margin``; a clear winner still replaces it."""
+    from bevclassic.alignment.correlation import _alternatives, _answer
+
+    seed = (10.0, np.array([100.0, 200.0]), 0.800, 0.90, True)
+    flip = (190.0, np.array([101.0, 230.0]), 0.810, 0.91, False)
+    slid = (10.5, np.array([100.0, 209.0]), 0.805, 0.89, False)
+    same = (10.2, np.array([100.3, 200.2]), 0.799, 0.90, False)  # the seed's own basin again
+    states = [flip, seed, slid, same]
+    assert _answer(states, 0.0) is flip  # no margin: the best last-level score wins
+    assert _answer(states, 0.02) is seed
+    assert _answer(states, 0.005) is flip
+    assert _answer([flip, slid], 0.02) is flip  # no seeded state: the best wins
+    alts = _alternatives(states, seed)
+    assert [round(s, 3) for _p, s, _s0 in alts] == [0.810, 0.805]  # best first, answer's basin dropped
+    assert isinstance(alts[0][0], Pose2D) and alts[0][0].distance(Pose2D(101.0, 230.0, 0.0)) < 1e-9
+    assert alts[0][2] == pytest.approx(0.91)
+
+
+def test_alignment_reports_its_alternatives(scene):
+    pose, query, window, grid = scene
+    a = registry.create("aligner", "correlation").align(
+        query, window, grid, Candidate(grid.cell_of(pose.xy), 1.0))
+    alts = a.debug["alternatives"]
+    assert all(isinstance(p, Pose2D) and -1 <= s <= 1 and -1 <= s0 <= 1 for p, s, s0 in alts)
+    assert [s for _p, s, _ in alts] == sorted((s for _p, s, _ in alts), reverse=True)
+    assert all(p.distance(a.pose) >= 1.0 or math.degrees(p.yaw_error(a.pose)) >= 3.0 for p, _s, _ in alts)
+    for key in ("level0_best", "level0_second", "level0_states", "level0_best_surface", "level0_yaws_deg"):
+        assert key in a.debug

@@ -373,3 +373,29 @@ def test_ncc_selection_compares_blocks_by_one_score_and_margin_gates_the_second_
         assert len(r.aligned) == 2 and r.pose == expect
     with pytest.raises(ConfigError, match="top_k_margin"):
         Localizer(dict(TEST_CONFIG, top_k_margin=1.5))
+
+
+#: the accuracy gate (issue 17): 20 noisy queries of a 500 m synthetic town (seed 7, a tuning
+#: seed; one window, so the coarse index is built once) localized with ``fast``. Measured at
+#: this commit: 19/20 within 2 m and 19/20 within 1 m; with the refinement levels removed
+#: (``resolutions=[2.0]``: 2 m/px level 0 only) 19/20 within 2 m but only 13/20 within 1 m, so
+#: both floors are asserted (each the measurement minus a margin for platform noise).
+GATE_MIN_R2M, GATE_MIN_R1M = 17, 16
+
+
+def test_accuracy_gate_fast_on_noisy_queries(tmp_path):
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "gate", seed=7, samples=20, level="noisy", town_size_m=500.0, window_m=500.0)
+    ds = Dataset(tmp_path / "gate")
+    loc = Localizer(resolve("fast")[1])
+    errors = []
+    for s in ds:
+        r = loc.localize_sample(ds, s)
+        errors.append(r.pose.distance(s.pose) if r.ok else math.inf)
+    within2, within1 = sum(e <= 2.0 for e in errors), sum(e <= 1.0 for e in errors)
+    assert within2 >= GATE_MIN_R2M and within1 >= GATE_MIN_R1M, (
+        f"fine stage regressed: {within2}/20 within 2 m (floor {GATE_MIN_R2M}), {within1}/20 within 1 m "
+        f"(floor {GATE_MIN_R1M}); errors {[round(e, 1) for e in errors]}")

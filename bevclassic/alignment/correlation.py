@@ -15,7 +15,10 @@ parabolic fits.
   ``+-seed_span_deg`` around each seed heading, and the best level-0 peak within
   ``seed_radius_m`` of the candidate's position is always refined to the last
   level (coarse levels can prefer a mode that slides along a curved road and that
-  only the finest level rejects). Without seeds all headings are swept.
+  only the finest level rejects). Without seeds all headings are swept. The coarse
+  stage's pose is usually right when its cell is: that basin stays the answer unless
+  another hypothesis (another basin of the block, the reversed heading, a mode further
+  along the road) beats it at the last level by more than ``seed_margin``.
 * Unknown query pixels do not count (masked NCC, :mod:`._ncc`); the multi-class
   score is the joint NCC of the stacked (optionally weighted) classes.
 * Finer levels search +-8 m (1 m/px and 0.5 m/px) around each hypothesis with the map
@@ -25,6 +28,8 @@ parabolic fits.
   walkway gaps at 0.5 m/px tell). Hypotheses that converge to one basin are merged
   before the next level; the best two (and the seed's) reach the last level.
 * Cost: about 70-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
+* ``Alignment.debug["alternatives"]``: the other distinct last-level hypotheses, best
+  first, as (pose, last-level score, level-0 score), the answer excluded.
 
 Confidence
 ----------
@@ -239,8 +244,10 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
                   for yaw_deg, xy, _score, s0, sd in states]
         debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
         debug["level_process_s"].append(time.process_time() - t_level - sum(debug["level_process_s"]))
-    yaw_deg, xy, score, s0, _ = max(states, key=lambda st: st[2])
-    peak = Peak(Pose2D(float(xy[0]), float(xy[1]), wrap_angle(math.radians(yaw_deg))), score)
+    answer = _answer(states, cfg.seed_margin)
+    yaw_deg, xy, score, s0, _ = answer
+    peak = Peak(_state_pose(answer), score)
+    debug["alternatives"] = _alternatives(states, answer)
     # second peak: the best level-0 score outside the chosen answer's neighbourhood
     ans = peak.pose
     near_h = _circ_diff_deg(yaws, math.degrees(ans.yaw)) < cfg.exclusion_deg
@@ -248,6 +255,38 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     outside = ~(near_h[:, None, None] & near_p[None])
     second = float(np.max(vol[outside])) if np.any(outside & np.isfinite(vol)) else 0.0
     return peak, max(s0, 1e-9), second, debug
+
+
+def _state_pose(st) -> Pose2D:
+    return Pose2D(float(st[1][0]), float(st[1][1]), wrap_angle(math.radians(st[0])))
+
+
+def _answer(states: list, seed_margin: float):
+    """The last level's answer: the best state, except that the coarse pose's own basin
+    (a seed-flagged state) is kept unless another beats it by more than ``seed_margin``."""
+    best = max(states, key=lambda st: st[2])
+    seeded = [st for st in states if st[4]]
+    if seed_margin <= 0 or not seeded:
+        return best
+    own = max(seeded, key=lambda st: st[2])
+    return best if best[2] > own[2] + seed_margin else own
+
+
+#: last-level states closer than this to a kept one (position and heading) are the same basin
+_SAME_BASIN_M, _SAME_BASIN_DEG = 1.0, 3.0
+
+
+def _alternatives(states: list, answer) -> list[tuple[Pose2D, float, float]]:
+    """The other distinct last-level states, best first: (pose, last-level score, level-0 score)."""
+    kept = [answer]
+    out = []
+    for st in sorted(states, key=lambda st: -st[2]):
+        if any(np.hypot(*(np.asarray(st[1]) - k[1])) < _SAME_BASIN_M
+               and _circ_diff_deg(st[0], k[0]) < _SAME_BASIN_DEG for k in kept):
+            continue
+        kept.append(st)
+        out.append((_state_pose(st), float(st[2]), float(st[3])))
+    return out
 
 
 def _merge_states(states: list, radius_m: float, radius_deg: float) -> list:
@@ -325,6 +364,9 @@ class CorrelationAligner:
         #: the best level-0 peak within this distance of the candidate's pose is refined to
         #: the last level whatever its rank (0 = no special treatment)
         seed_radius_m: float = 5.0
+        #: that basin stays the answer unless another hypothesis beats it at the last level
+        #: by more than this NCC (0 = the best last-level score wins)
+        seed_margin: float = 0.0
         #: +- position window of each finer level around the previous estimate, metres
         #: (4 / 1.5 m lost along-road slides of 2-20 m whose true basin was a few metres
         #: away; the last level's FFT costs little more for a wider window)
@@ -370,6 +412,8 @@ class CorrelationAligner:
                 raise ValueError(f"blur_m needs {n} values >= 0 (one per level) or none")
             if any(r <= 0 for r in self.resolutions) or any(s <= 0 for s in self.heading_steps_deg):
                 raise ValueError("resolutions and heading steps must be positive")
+            if not 0.0 <= self.seed_margin <= 1.0:
+                raise ValueError(f"seed_margin must be in [0, 1], got {self.seed_margin}")
             if self.hypotheses < 1 or self.final_hypotheses < 1 or self.batch < 1:
                 raise ValueError("hypotheses, final_hypotheses and batch must be >= 1")
             for k, v in self.class_weights.items():

@@ -1,0 +1,335 @@
+"""Where does the fine stage lose a correct coarse answer? Per-sample diagnosis of ``fast``.
+
+For every sample: is the truth in the coarse top-1 cell / its 3x3 block, how far the
+top-1 candidate's own pose (the pyramid's seed) is from the truth and whether its
+heading seeds hold the true heading, which aligned candidate won and at what score,
+the final error split along / across the true heading, a flipped heading, and
+whether the true basin was among the aligner's level-0 hypotheses or its last-level
+states. Each miss whose truth lay in the top-1 block gets one loss label (see
+:func:`loss_label`).
+
+The coarse retrieval does not depend on the fine stage's settings, so it is cached
+per sample (``--cache``) and only the fine stage runs again for each variant; a
+variant is ``--set key=value`` on top of ``--preset``, as in ``bevclassic eval``.
+``--vs`` runs further configurations on the same samples in the same process and
+prints the paired fixed / broken counts against the first and the CPU times (``time.process_time`` of
+the fine stage, interleaved sample by sample, so machine load hits both alike)::
+
+    PYTHONPATH=. .venv/bin/python eval/bench_fine.py DATASET [DATASET ...] --out OUT.jsonl \\
+        [--set aligner.options.seed_radius_m=8] [--vs 'select=confidence top_k=1' ...] [--limit N]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bevclassic.config import parse_overrides  # noqa: E402
+from bevclassic.dataset import Dataset  # noqa: E402
+from bevclassic.geometry import Pose2D, angle_diff  # noqa: E402
+from bevclassic.grid import SearchGrid  # noqa: E402
+from bevclassic.localizer import Localizer, align_candidates, load_inputs  # noqa: E402
+from bevclassic.presets import resolve  # noqa: E402
+
+#: a hypothesis is "the true basin" within this distance and heading of the truth
+BASIN_M, BASIN_DEG = 4.0, 10.0
+#: an error is a slide along the road when its along-heading part is this many times its
+#: across part (and the heading is right mod 180 deg)
+SLIDE_RATIO = 3.0
+
+
+def pose_errors(pose: Pose2D, truth: Pose2D) -> dict:
+    """Distance, along/across the true heading, heading error (deg) and flip of ``pose``."""
+    ((along, across),) = truth.inverse().transform(np.array([pose.xy]))
+    dyaw = math.degrees(abs(angle_diff(pose.yaw, truth.yaw)))
+    return {"err": float(math.hypot(along, across)), "along": float(along), "across": float(across),
+            "yaw_err": float(dyaw), "flipped": bool(dyaw > 150.0)}
+
+
+def _state_errors(states, truth: Pose2D) -> list[dict]:
+    out = []
+    for yaw_deg, xy, score, seeded in states:
+        e = pose_errors(Pose2D(float(xy[0]), float(xy[1]), math.radians(yaw_deg)), truth)
+        out.append({"err": round(e["err"], 2), "yaw_err": round(e["yaw_err"], 1), "score": round(float(score), 4),
+                    "seed": bool(seeded)})
+    return out
+
+
+def _in_basin(e: dict) -> bool:
+    return e["err"] <= BASIN_M and e["yaw_err"] <= BASIN_DEG
+
+
+def loss_label(rec: dict) -> str:
+    """Why a sample with the truth in the top-1 block ended more than 2 m off.
+
+    ``reselect``: a lower-ranked cell replaced a rank-0 alignment that was within 2 m;
+    ``seed_heading``: the rank-0 candidate's heading seeds all miss the true heading;
+    ``level0``: the true basin was not among the level-0 hypotheses of the rank-0 block;
+    ``pruned``: it was, but no last-level state came within 2 m (dropped or drifted);
+    ``final_pick``: a last-level state within 2 m existed but another state won.
+    """
+    r0 = next((a for a in rec["aligned"] if a["rank"] == 0), None)
+    if rec["chosen_rank"] not in (None, 0) and r0 is not None and r0["err"] is not None and r0["err"] <= 2.0:
+        return "reselect"
+    if r0 is None or r0["err"] is None:
+        return "failed"
+    if not rec["seed_has_truth"]:
+        return "seed_heading"
+    if not any(_in_basin(s) for s in r0["level0"]):
+        return "level0"
+    if not any(s["err"] <= 2.0 and s["yaw_err"] <= 3.0 for s in r0["final"]):
+        return "pruned"
+    return "final_pick"
+
+
+class RetrievalCache:
+    """Coarse retrievals per sample on disk (they do not depend on the fine stage)."""
+
+    def __init__(self, root: Path | None, loc: Localizer):
+        self.root = root
+        self.loc = loc
+        self._index_key = None
+        self._index = None
+
+    def get(self, ds: Dataset, sample, query, window, grid):
+        path = None
+        if self.root is not None:
+            path = self.root / ds.root.name / f"{sample.id}.pkl"
+            if path.is_file():
+                return pickle.loads(path.read_bytes())
+        key = (str(ds.root), sample.map, grid.window)
+        if key != self._index_key:
+            self._index, self._index_key = None, None
+            self._index, self._index_key = self.loc.prepare(window, grid), key
+        retrieval = self.loc.retriever.retrieve(query, self._index)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            slim = type(retrieval)(retrieval.candidates, retrieval.cell_scores, retrieval.margin,
+                                   retrieval.ok, retrieval.reason, {})
+            path.write_bytes(pickle.dumps(slim))
+        return retrieval
+
+
+def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, truth: Pose2D) -> dict:
+    """Run the fine stage on one cached retrieval and describe what it did."""
+    true_cell = grid.cell_of(truth.xy) if grid.contains(truth.xy) else None
+    top = retrieval.best
+    rec: dict = {"true_cell": list(true_cell) if true_cell else None,
+                 "cell": list(top.cell) if top else None, "margin": float(retrieval.margin)}
+    rec["in1"] = bool(top is not None and true_cell is not None and tuple(top.cell) == tuple(true_cell))
+    rec["in3"] = bool(top is not None and true_cell is not None
+                      and SearchGrid.cells_within(tuple(top.cell), tuple(true_cell), 1))
+    rec["coarse"] = pose_errors(top.pose, truth) if top is not None and top.pose is not None else None
+    span = float(getattr(loc.aligner.config, "seed_span_deg", 180.0)) + 1.5
+    seeds = [] if top is None else ([top.pose.yaw] if top.pose is not None else []) + [y for y, _ in top.headings]
+    rec["seed_has_truth"] = bool(not seeds or any(math.degrees(abs(angle_diff(s, truth.yaw))) <= span
+                                                  for s in seeds))
+    t0 = time.process_time()
+    aligned, chosen = align_candidates(loc.aligner, query, window, grid, retrieval, loc.config)
+    rec["align_cpu_s"] = time.process_time() - t0
+    rec["aligned"] = []
+    for a in aligned:
+        al = a.alignment
+        e = pose_errors(al.pose, truth) if al.pose is not None else None
+        last = max((k for k in al.debug if k.startswith("level") and k.endswith("_states")), default=None,
+                   key=lambda k: int(k[5:-7]) if k[5:-7].isdigit() else -1)
+        rec["aligned"].append({
+            "rank": a.rank, "cell": list(a.candidate.cell), "score": round(float(a.score), 4),
+            "ok": bool(al.ok), "confidence": round(float(al.confidence), 4),
+            "err": None if e is None else round(e["err"], 3), "yaw_err": None if e is None else round(e["yaw_err"], 2),
+            "level0": _state_errors(al.debug.get("level0_states", []), truth),
+            "final": _state_errors(al.debug.get(last, []), truth) if last else [],
+            "alternatives": [dict(pose_errors(p, truth), score=round(float(s), 4))
+                             for p, s, _s0 in al.debug.get("alternatives", [])]})
+    rec["chosen_rank"] = None if chosen is None else aligned[chosen].rank
+    final = None if chosen is None else aligned[chosen].alignment
+    rec["final"] = pose_errors(final.pose, truth) if final is not None else None
+    err = rec["final"]["err"] if rec["final"] else math.inf
+    rec["slid"] = bool(rec["final"] is not None and err > 2.0 and not rec["final"]["flipped"]
+                       and abs(rec["final"]["along"]) > SLIDE_RATIO * abs(rec["final"]["across"]))
+    rec["loss"] = loss_label(rec) if rec["in3"] and err > 2.0 else ""
+    return rec
+
+
+def _dataset(arg: str, limit: int | None) -> tuple[Dataset, int | None]:
+    """``PATH`` or ``PATH:N`` (its first N samples; else the first ``limit``)."""
+    path, _, n = str(arg).rpartition(":") if ":" in str(arg) else (str(arg), "", "")
+    return Dataset(path), int(n) if n else limit
+
+
+def run(datasets, configs: list[dict], *, cache: Path | None, limit: int | None, out: Path | None):
+    """Diagnose every sample under each config (interleaved); returns one record list per config."""
+    locs = [Localizer(c) for c in configs]
+    rcache = RetrievalCache(cache, locs[0])
+    results: list[list[dict]] = [[] for _ in configs]
+    fh = out.open("w", encoding="utf-8") if out is not None else None
+    try:
+        for d in datasets:
+            ds, n = _dataset(d, limit)
+            for sample in list(ds)[:n]:
+                window, grid = ds.load_window(sample)
+                inputs, _ = load_inputs(ds, sample)
+                query = locs[0].segmenter.segment(inputs)
+                if tuple(query.classes) != tuple(window.classes):
+                    query = query.with_classes(window.classes)
+                retrieval = rcache.get(ds, sample, query, window, grid)
+                for i, loc in enumerate(locs):
+                    rec = {"dataset": ds.root.name, "id": sample.id, "config": i}
+                    rec.update(diagnose_sample(loc, query, window, grid, retrieval, sample.pose))
+                    results[i].append(rec)
+                    if fh is not None:
+                        fh.write(json.dumps(rec) + "\n")
+                        fh.flush()
+    finally:
+        if fh is not None:
+            fh.close()
+    return results
+
+
+def summary(recs: list[dict]) -> dict:
+    n = len(recs)
+    err = np.array([r["final"]["err"] if r["final"] else np.inf for r in recs])
+    losses: dict[str, int] = {}
+    for r in recs:
+        if r["loss"]:
+            losses[r["loss"]] = losses.get(r["loss"], 0) + 1
+    lost = [r for r in recs if r["loss"]]
+    return {"n": n, "top1x1": float(np.mean([r["in1"] for r in recs])), "top3x3": float(np.mean([r["in3"] for r in recs])),
+            "r1": float(np.mean(err <= 1.0)), "r2": float(np.mean(err <= 2.0)),
+            "lost_in_block": len(lost), "losses": losses,
+            "flipped": sum(bool(r["final"] and r["final"]["flipped"]) for r in lost),
+            "slid": sum(r["slid"] for r in lost),
+            "reselected": sum(r["chosen_rank"] not in (None, 0) for r in recs),
+            "align_cpu_ms": 1000.0 * float(np.mean([r["align_cpu_s"] for r in recs]))}
+
+
+def paired(a: list[dict], b: list[dict], tol: float = 2.0) -> tuple[list[str], list[str]]:
+    """(fixed, broken) sample ids of ``b`` against ``a`` at ``tol`` metres."""
+    def hit(r):
+        return r["final"] is not None and r["final"]["err"] <= tol
+
+    fixed = [f"{x['dataset']}/{x['id']}" for x, y in zip(a, b) if not hit(x) and hit(y)]
+    broken = [f"{x['dataset']}/{x['id']}" for x, y in zip(a, b) if hit(x) and not hit(y)]
+    return fixed, broken
+
+
+def cpu_per_query(datasets, configs: list[dict], *, limit: int | None) -> list[float]:
+    """Mean CPU ms of a whole ``Localizer.localize`` (segment, retrieve, align) per config.
+
+    The configs run one after the other on each query (A B A B ...), so machine load hits
+    them alike; each window's coarse index is built once, outside the timing (as the
+    localizer's window cache does for samples that share a window).
+    """
+    locs = [Localizer(c) for c in configs]
+    total = [0.0] * len(locs)
+    n = 0
+    for d in datasets:
+        ds, m = _dataset(d, limit)
+        key = index = None
+        for sample in list(ds)[:m]:
+            window, grid = ds.load_window(sample)
+            if (sample.map, grid.window) != key:
+                index, key = None, None
+                index, key = locs[0].prepare(window, grid), (sample.map, grid.window)
+            inputs, _ = load_inputs(ds, sample)
+            for i, loc in enumerate(locs):
+                t0 = time.process_time()
+                loc.localize(inputs, window, grid, index=index)
+                total[i] += time.process_time() - t0
+            n += 1
+    return [1000.0 * t / max(n, 1) for t in total]
+
+
+def _pct(x: float) -> str:
+    return f"{100.0 * x:.1f}"
+
+
+def report(res: list[list[dict]], labels: list[str], command: str, cpu: list[float] | None) -> str:
+    """Markdown: per dataset group, each config's recalls, losses and CPU, and paired counts."""
+    groups = sorted({r["dataset"].split("_")[0] for r in res[0]})
+    lines = ["# Fine stage: does it keep what the coarse stage found?", "",
+             f"Command: `{command}`", "",
+             "Same samples and the same cached coarse retrievals for every configuration; the fine stage "
+             "runs for each in turn on each sample (CPU interleaved). `lost` = truth in the top-1 cell's "
+             "3x3 block but final error > 2 m, by cause (see `eval/bench_fine.py::loss_label`).", "",
+             "| set | config | n | top-1x1 % | top-3x3 % | R@1 m % | R@2 m % | lost in block | causes | "
+             "flipped | slid | fine-stage CPU ms |", "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|"]
+    for g in groups:
+        for label, recs in zip(labels, res):
+            sm = summary([r for r in recs if r["dataset"].split("_")[0] == g])
+            causes = ", ".join(f"{k} {v}" for k, v in sorted(sm["losses"].items()))
+            lines.append(f"| {g} | {label} | {sm['n']} | {_pct(sm['top1x1'])} | {_pct(sm['top3x3'])} | "
+                         f"{_pct(sm['r1'])} | {_pct(sm['r2'])} | {sm['lost_in_block']} | {causes or '-'} | "
+                         f"{sm['flipped']} | {sm['slid']} | {sm['align_cpu_ms']:.0f} |")
+    lines += ["", "Paired against the first configuration (samples fixed / broken):", "",
+              "| set | config | @1 m fixed | @1 m broken | @2 m fixed | @2 m broken |", "|---|---|---:|---:|---:|---:|"]
+    for g in groups:
+        for i in range(1, len(res)):
+            a = [r for r in res[0] if r["dataset"].split("_")[0] == g]
+            b = [r for r in res[i] if r["dataset"].split("_")[0] == g]
+            (f1, b1), (f2, b2) = paired(a, b, 1.0), paired(a, b, 2.0)
+            lines.append(f"| {g} | {labels[i]} | {len(f1)} | {len(b1)} | {len(f2)} | {len(b2)} |")
+    if cpu is not None:
+        lines += ["", "CPU per query of the whole localizer (segment + retrieve + align, window index built "
+                      "once outside the timing), configs interleaved on the same queries in one process:", "",
+                  "| config | CPU ms per query |", "|---|---:|"]
+        lines += [f"| {label} | {ms:.0f} |" for label, ms in zip(labels, cpu)]
+    return "\n".join(lines) + "\n"
+
+
+def _config(preset: str, sets: list[str]) -> dict:
+    return resolve(preset, parse_overrides(sets))[1]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("datasets", nargs="+", help="dataset folders, each optionally PATH:N (its first N samples)")
+    ap.add_argument("--preset", default="fast")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--vs", action="append", default=[],
+                    help="space-separated KEY=VALUE overrides of another config (repeatable), on top of --set")
+    ap.add_argument("--cache", default=None, help="folder for cached retrievals")
+    ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--out", default=None, help="per-sample records (jsonl)")
+    ap.add_argument("--report", default=None, help="write the markdown tables here")
+    ap.add_argument("--labels", nargs="+", default=None, help="names of the configs in the report")
+    ap.add_argument("--cpu", nargs="*", default=None, metavar="DATASET",
+                    help="also time whole queries of every config on these datasets (PATH or PATH:N)")
+    args = ap.parse_args(argv)
+    configs = [_config(args.preset, args.sets)]
+    configs += [_config(args.preset, args.sets + vs.split()) for vs in args.vs]
+    res = run(args.datasets, configs, cache=Path(args.cache) if args.cache else None, limit=args.limit,
+              out=Path(args.out) if args.out else None)
+    for i, recs in enumerate(res):
+        print(f"config {i}: {json.dumps(summary(recs))}")
+        for r in recs:
+            if r["loss"]:
+                f = r["final"]
+                print(f"  {r['dataset']}/{r['id']} loss={r['loss']} err={f['err']:.1f} along={f['along']:.1f} "
+                      f"yaw_err={f['yaw_err']:.0f} rank={r['chosen_rank']} coarse_err="
+                      f"{r['coarse']['err'] if r['coarse'] else -1:.1f}/{r['coarse']['yaw_err'] if r['coarse'] else -1:.0f}"
+                      f" aligned={[(a['rank'], a['score'], a['err']) for a in r['aligned']]}")
+    if args.report:
+        labels = args.labels or [f"config {i}" for i in range(len(res))]
+        cpu = cpu_per_query(args.cpu, configs, limit=args.limit) if args.cpu else None
+        command = "PYTHONPATH=. .venv/bin/python eval/bench_fine.py " + " ".join(argv if argv is not None
+                                                                                 else sys.argv[1:])
+        Path(args.report).write_text(report(res, labels, command, cpu), encoding="utf-8")
+    for i in range(1, len(res)):
+        for tol in (1.0, 2.0):
+            fixed, broken = paired(res[0], res[i], tol)
+            print(f"config {i} vs 0 @{tol:g} m: fixed {len(fixed)} {fixed}; broken {len(broken)} {broken}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
