@@ -253,9 +253,22 @@ def _pct(x: float) -> str:
     return f"{100.0 * x:.1f}"
 
 
+#: synthetic datasets are grouped by level (the folder name's first word); the others are maps
+SYNTHETIC_LEVELS = ("clean", "noisy", "hard")
+
+
+def _groups(recs: list[dict]) -> list[tuple[str, callable]]:
+    """(name, record filter) of each dataset group, and of all real maps together."""
+    names = sorted({r["dataset"].split("_")[0] for r in recs})
+    groups = [(g, lambda r, g=g: r["dataset"].split("_")[0] == g) for g in names]
+    if sum(g not in SYNTHETIC_LEVELS for g in names) > 1:
+        groups.append(("real maps (all)", lambda r: r["dataset"].split("_")[0] not in SYNTHETIC_LEVELS))
+    return groups
+
+
 def report(res: list[list[dict]], labels: list[str], command: str, cpu: list[float] | None) -> str:
     """Markdown: per dataset group, each config's recalls, losses and CPU, and paired counts."""
-    groups = sorted({r["dataset"].split("_")[0] for r in res[0]})
+    groups = _groups(res[0])
     lines = ["# Fine stage: does it keep what the coarse stage found?", "",
              f"Command: `{command}`", "",
              "Same samples and the same cached coarse retrievals for every configuration; the fine stage "
@@ -263,19 +276,19 @@ def report(res: list[list[dict]], labels: list[str], command: str, cpu: list[flo
              "3x3 block but final error > 2 m, by cause (see `eval/bench_fine.py::loss_label`).", "",
              "| set | config | n | top-1x1 % | top-3x3 % | R@1 m % | R@2 m % | lost in block | causes | "
              "flipped | slid | fine-stage CPU ms |", "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|"]
-    for g in groups:
+    for g, keep in groups:
         for label, recs in zip(labels, res):
-            sm = summary([r for r in recs if r["dataset"].split("_")[0] == g])
+            sm = summary([r for r in recs if keep(r)])
             causes = ", ".join(f"{k} {v}" for k, v in sorted(sm["losses"].items()))
             lines.append(f"| {g} | {label} | {sm['n']} | {_pct(sm['top1x1'])} | {_pct(sm['top3x3'])} | "
                          f"{_pct(sm['r1'])} | {_pct(sm['r2'])} | {sm['lost_in_block']} | {causes or '-'} | "
                          f"{sm['flipped']} | {sm['slid']} | {sm['align_cpu_ms']:.0f} |")
     lines += ["", "Paired against the first configuration (samples fixed / broken):", "",
               "| set | config | @1 m fixed | @1 m broken | @2 m fixed | @2 m broken |", "|---|---|---:|---:|---:|---:|"]
-    for g in groups:
+    for g, keep in groups:
         for i in range(1, len(res)):
-            a = [r for r in res[0] if r["dataset"].split("_")[0] == g]
-            b = [r for r in res[i] if r["dataset"].split("_")[0] == g]
+            a = [r for r in res[0] if keep(r)]
+            b = [r for r in res[i] if keep(r)]
             (f1, b1), (f2, b2) = paired(a, b, 1.0), paired(a, b, 2.0)
             lines.append(f"| {g} | {labels[i]} | {len(f1)} | {len(b1)} | {len(f2)} | {len(b2)} |")
     if cpu is not None:
@@ -300,6 +313,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None, help="folder for cached retrievals")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--out", default=None, help="per-sample records (jsonl)")
+    ap.add_argument("--from-records", default=None,
+                    help="re-read the per-sample records of an earlier --out instead of running")
     ap.add_argument("--report", default=None, help="write the markdown tables here")
     ap.add_argument("--labels", nargs="+", default=None, help="names of the configs in the report")
     ap.add_argument("--cpu", nargs="*", default=None, metavar="DATASET",
@@ -307,8 +322,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     configs = [_config(args.preset, args.sets)]
     configs += [_config(args.preset, args.sets + vs.split()) for vs in args.vs]
-    res = run(args.datasets, configs, cache=Path(args.cache) if args.cache else None, limit=args.limit,
-              out=Path(args.out) if args.out else None)
+    if args.from_records:
+        res = [[] for _ in configs]
+        for line in Path(args.from_records).read_text(encoding="utf-8").splitlines():
+            rec = json.loads(line)
+            res[rec["config"]].append(rec)
+    else:
+        res = run(args.datasets, configs, cache=Path(args.cache) if args.cache else None, limit=args.limit,
+                  out=Path(args.out) if args.out else None)
     for i, recs in enumerate(res):
         print(f"config {i}: {json.dumps(summary(recs))}")
         for r in recs:
