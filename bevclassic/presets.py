@@ -20,17 +20,16 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "wr
 
 DEFAULT_PRESET = "fast"
 
-# The fine stage of ``fast`` (eval/results/fine.md, fine_notes.md): the coarse pose's own basin
-# stays the answer unless another hypothesis of the 3x3 block beats it at the 0.5 m level by more
-# than ``seed_margin`` NCC, and only the top cell is aligned. A lower-ranked cell (``top_k`` 3,
-# ``select: ncc``) or a flipped / slid basin of the block winning by a small margin lost correct
-# coarse answers and never won one back on the tuning seeds (0-99); the margin is safe anywhere
-# in 0.01-1 there. The alignment of up to 3 cells is still available (``top_k``, ``select``).
+# The fine stage of ``fast`` aligns the top cell only (eval/results/fine.md, fine_notes.md): on
+# the tuning seeds (0-99) re-selecting a lower-ranked cell by placement NCC (``top_k`` 3,
+# ``select: ncc``, as before) lost a correct coarse answer and won none back, and aligning one
+# cell costs a third less. Inside the block the correlation aligner keeps the coarse pose's own
+# basin unless another hypothesis clearly wins (its ``seed_margin``).
 PRESETS: dict[str, dict] = {
     "fast": {
         "segmenter": {"name": "query", "options": {}},
         "retriever": {"name": "pyramid", "options": {}},
-        "aligner": {"name": "correlation", "options": {"seed_margin": 0.03}},
+        "aligner": {"name": "correlation", "options": {}},
         "frames": 1, "top_k": 1,
     },
     "accurate": {

@@ -27,6 +27,7 @@ import pickle
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -257,7 +258,7 @@ def _pct(x: float) -> str:
 SYNTHETIC_LEVELS = ("clean", "noisy", "hard")
 
 
-def _groups(recs: list[dict]) -> list[tuple[str, callable]]:
+def _groups(recs: list[dict]) -> list[tuple[str, Callable[[dict], bool]]]:
     """(name, record filter) of each dataset group, and of all real maps together."""
     names = sorted({r["dataset"].split("_")[0] for r in recs})
     groups = [(g, lambda r, g=g: r["dataset"].split("_")[0] == g) for g in names]

@@ -365,8 +365,8 @@ class CorrelationAligner:
         #: the last level whatever its rank (0 = no special treatment)
         seed_radius_m: float = 5.0
         #: that basin stays the answer unless another hypothesis beats it at the last level
-        #: by more than this NCC (0 = the best last-level score wins)
-        seed_margin: float = 0.0
+        #: by more than this NCC (0 = the best last-level score wins; eval/results/fine_notes.md)
+        seed_margin: float = 0.03
         #: +- position window of each finer level around the previous estimate, metres
         #: (4 / 1.5 m lost along-road slides of 2-20 m whose true basin was a few metres
         #: away; the last level's FFT costs little more for a wider window)
