@@ -85,7 +85,8 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Pre
     (when not ok), ``confidence``, ``margin``, ``frames``, ``rank`` (retrieval rank of
     the winning candidate), ``cpu_s``, ``stage_s`` (per-stage wall seconds) and
     ``cell_scores`` (the coarse grid's best score per cell, rows north->south, ``null``
-    where not evaluated) for the score heat maps.
+    where not evaluated) for the score heat maps. :func:`evaluate` adds ``segmenter`` when the
+    configured segmenter picks one per sample (``auto``).
     """
     extra: dict = {}
     if not result.ok:
