@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 pytest.importorskip("distributed", reason="the dist extra (dask[distributed]) is not installed")
+pytestmark = pytest.mark.slow  # starts a scheduler and two worker processes
 
 from bevclassic.dataset import read_predictions  # noqa: E402
 

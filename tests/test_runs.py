@@ -260,6 +260,7 @@ def _wait_gone(pids: set[int], seconds: float) -> set[int]:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.slow
 def test_sigterm_stops_workers_and_keeps_predictions_valid(town14, tmp_path):
     import signal
 
@@ -280,6 +281,7 @@ def test_sigterm_stops_workers_and_keeps_predictions_valid(town14, tmp_path):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.slow
 def test_workers_exit_after_sigkill_of_the_parent(town14, tmp_path):
     p, kids = _start_pool_eval(town14, tmp_path / "run", first_line=False)
     p.kill()
@@ -317,6 +319,7 @@ def mixed(tmp_path_factory):
     return root, [d["id"] for d in lines]
 
 
+@pytest.mark.slow
 def test_auto_picks_per_sample_and_eval_says_which(mixed, tmp_path, capsys):
     from bevclassic.dataset import Dataset
 
