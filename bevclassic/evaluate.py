@@ -363,6 +363,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     with FolderLock(out) as lock:
         if lock.took_over_text:
             tell(lock.took_over_text)
+        for tmp in out.glob(".*.tmp"):  # a rewrite killed before its replace; we are the only writer
+            tmp.unlink()
         from . import __version__
 
         for text in _check_config(out, {"preset": label, "localizer": cfg,

@@ -78,6 +78,10 @@ def test_retry_rewrite_is_atomic(planted, tmp_path, monkeypatch):
         E.evaluate(planted, out, TEST_CONFIG, plots=False)
     assert (out / "predictions.jsonl").read_bytes() == before
     assert not [p for p in out.iterdir() if p.suffix == ".tmp"]
+    monkeypatch.undo()
+    (out / ".predictions.jsonl.x1.tmp").write_bytes(b"half a rewrite (SIGKILL before the replace)")
+    again = E.evaluate(planted, out, TEST_CONFIG, plots=False)
+    assert again.retried == 1 and not list(out.glob(".*.tmp"))
 
 
 # --- 2. one writer per run folder ------------------------------------------------------------
