@@ -85,7 +85,8 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Pre
     (when not ok), ``confidence``, ``margin``, ``frames``, ``rank`` (retrieval rank of
     the winning candidate), ``cpu_s``, ``stage_s`` (per-stage wall seconds) and
     ``cell_scores`` (the coarse grid's best score per cell, rows north->south, ``null``
-    where not evaluated) for the score heat maps.
+    where not evaluated) for the score heat maps. :func:`evaluate` adds ``segmenter`` when the
+    configured segmenter picks one per sample (``auto``).
     """
     extra: dict = {}
     if not result.ok:
@@ -365,6 +366,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     with FolderLock(out) as lock:
         if lock.took_over_text:
             tell(lock.took_over_text)
+        for tmp in out.glob(".*.tmp"):  # a rewrite killed before its replace; we are the only writer
+            tmp.unlink()
         from . import __version__
 
         for text in _check_config(out, {"preset": label, "localizer": cfg,
