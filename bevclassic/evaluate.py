@@ -283,7 +283,7 @@ def _check_config(out: Path, record: dict) -> list[str]:
             record = dict(record, earlier_versions=list(old.get("earlier_versions") or []) + [before])
         elif old is not None and old.get("earlier_versions"):
             record = dict(record, earlier_versions=old["earlier_versions"])
-    atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+    atomic_write_text(path, json.dumps(record, indent=2, allow_nan=False) + "\n")
     return notes
 
 

@@ -27,7 +27,8 @@ DEFAULT_PRESET = "fast"
 # basin unless another hypothesis clearly wins (its ``seed_margin``).
 PRESETS: dict[str, dict] = {
     "fast": {
-        "segmenter": {"name": "query", "options": {}},
+        # the sample's query raster, else its lidar (+ cameras): bevclassic.segmentation.auto
+        "segmenter": {"name": "auto", "options": {}},
         "retriever": {"name": "pyramid", "options": {}},
         "aligner": {"name": "correlation", "options": {}},
         "frames": 1, "top_k": 1,

@@ -48,12 +48,12 @@ PIC = REPO / "eval" / "lidar"
 FRAME = EgoFrame.square(100.0, 0.5)
 EVAL_CLASSES = ("drivable_area", "walkway", "ped_crossing", "stop_line", "divider")
 #: front-end variants of the simulated localization rows (label -> LidarBEVConfig options)
-SIM_VARIANTS = {"default": {}, "low reference": {"level_reference": "low"},
-                "session 2 default": {"markings": {"evidence": "lines"}, "material_labels": False,
+SIM_VARIANTS = {"default": {}, "low reference": {"march": {"level_reference": "low"}},
+                "session 2 default": {"markings": {"evidence": "lines"}, "material": {"enabled": False},
                                       "ground": {"max_slope": 0.0}}}
 #: front-end variants of the Argoverse 2 rows (label suffix -> LidarBEVConfig options)
-AV2_VARIANTS = {"": None, ", wide mask": {"walls_valid": True, "raised_known_m": 20.0},
-                ", low reference": {"level_reference": "low"}}
+AV2_VARIANTS = {"": None, ", wide mask": {"walls_valid": True, "march": {"raised_known_m": 20.0}},
+                ", low reference": {"march": {"level_reference": "low"}}}
 #: the Argoverse 2 map has no walkway, stop-line or carpark layer: the query's are not compared
 AV2_MAP_CLASSES = ("drivable_area", "ped_crossing", "divider")
 
@@ -564,12 +564,12 @@ NOTES = [
     "each earlier sweep adds its own far-range errors; fusing by the nearest observer "
     "(`fusion=nearest`, new option) instead of the range-weighted mean was +1 pose at 4 sweeps and -2 "
     "at 8, so the mean stays.",
-    "**Options measured and left off:** *low reference* (`level_reference=low`) is the best 32-beam row "
+    "**Options measured and left off:** *low reference* (`march.level_reference=low`) is the best 32-beam row "
     "here (8 sweeps 0.72 dry) but costs the real nuScenes keyframe 0.88 -> 0.73 drivable IoU (precision "
     "0.80; the lowest ground within 8 m there is a verge or drain beside a cambered road); a percentile "
     "instead of the minimum (20th / 35th: nuScenes 0.78 / 0.79) and a clip of the reference to 4-10 cm "
     "below the smooth surface (nuScenes 0.85, but the simulated gain gone) did not fix that, so they were "
-    "not kept. `reentry_factor=1.0` (a road return seen across a sidewalk after a long gap re-enters the "
+    "not kept. `march.reentry_factor=1.0` (a road return seen across a sidewalk after a long gap re-enters the "
     "road at one curb step instead of 1.5) was +1 of 24 tuning poses at R@2m but drivable IoU 0.79 -> "
     "0.74, so it stays 1.5.",
     "**Accumulation** (`accumulation=per_sweep`): every sweep is moved back into its own ego frame and "

@@ -21,7 +21,8 @@ import numpy as np
 from bevclassic.dataset import Dataset, read_predictions
 from bevclassic.geometry import angle_diff
 
-MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe", "synthetic-town")
+MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe", "osm-helsinki",
+        "synthetic-town")
 # A miss beyond 10 m counts as a slide along the road when it stays within this distance
 # of the true road axis (the line through the true pose along its heading) ...
 SLIDE_ACROSS_M = 2.0

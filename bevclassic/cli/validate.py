@@ -6,6 +6,8 @@ import sys
 
 
 def add_arguments(p):
+    p.epilog = ("The format (dataset.json, samples.jsonl, maps, predictions, metrics and bevclassic's "
+                "extensions) is described in docs/dataset-format.md of the bevclassic repository.")
     p.add_argument("dataset", help="dataset folder (with dataset.json and samples.jsonl)")
     p.add_argument("--shallow", action="store_true", help="do not open rasters and sensor files")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
