@@ -178,10 +178,11 @@ def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
 
     Read from the retriever's options by the naming convention of the built-in
     retrievers (``resolution``, ``*_resolution``, ``resolutions``). Empty when the
-    query raster is not used as is (a sensor segmenter builds its own BEV).
+    query raster is not used as is (a sensor segmenter builds its own BEV); ``auto``
+    uses the query raster wherever a sample has one.
     """
     seg, ret = config.get("segmenter") or {}, config.get("retriever") or {}
-    if seg.get("name", "query") != "query" or "name" not in ret:
+    if seg.get("name", "query") not in ("query", "auto") or "name" not in ret:
         return ()
     cfg = from_mapping(get("retriever", ret["name"]).cls.Config, ret.get("options") or {},
                        where=f"retriever[{ret['name']}]")

@@ -408,3 +408,25 @@ def test_a_missing_query_file_is_a_per_sample_error_not_a_dataset_wide_one(tmp_p
     preds = read_predictions(out / "predictions.jsonl")
     assert sorted(preds) == ["s000", "s001", "s002"]
     assert not preds["s001"].ok and "raster file not found" in preds["s001"].extra["reason"]
+
+
+def test_raster_guard_covers_segmenters_towns_and_search_canvases():
+    """The one raster-size guard also stands before the lidar/camera BEV canvases, a synthetic town
+    and an aligner's search canvas, whose sizes come from user options (size_m, resolution,
+    town size, cell size): each is refused before allocating, naming what and the limit."""
+    from bevclassic import registry
+    from bevclassic.raster import RasterTooLargeError
+    from bevclassic.synth.town import make_town
+
+    for name in ("lidar", "camera"):
+        with pytest.raises(RasterTooLargeError, match=f"{name} BEV of 2000 m"):
+            registry.create("segmenter", name, {"size_m": 2000.0, "resolution": 0.02})
+    with pytest.raises(RasterTooLargeError, match="synthetic town"):
+        make_town(0, size_m=20000.0, resolution=0.05)
+    from bevclassic.alignment._search import map_canvas
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import CLASSES, MapRaster
+
+    window = MapRaster(np.zeros((6, 20, 20), bool), CLASSES, MapFrame((0.0, 0.0, 10.0, 10.0), 0.5))
+    with pytest.raises(RasterTooLargeError, match="search canvas"):
+        map_canvas(window, CLASSES, (0.0, 0.0, 100000.0, 100000.0), 0.5)

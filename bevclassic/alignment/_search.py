@@ -148,6 +148,10 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
     base = MapFrame(bounds, wf.resolution)
     inter = (max(bounds[0], wf.bounds[0]), max(bounds[1], wf.bounds[1]),
              min(bounds[2], wf.bounds[2]), min(bounds[3], wf.bounds[3]))
+    from ..raster import check_raster_size
+
+    # a search canvas grows with the grid's cells (cell_m / grid_cells of the dataset)
+    check_raster_size(frame.shape, len(classes) + 1, 8.0, what=f"search canvas {bounds} at {resolution:g} m/px")
     layers_base = np.zeros((len(classes),) + base.shape, np.float32)
     known_base = np.zeros(base.shape, np.float32)
     if inter[2] > inter[0] and inter[3] > inter[1]:

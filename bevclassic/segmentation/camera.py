@@ -57,6 +57,10 @@ class CameraSegmenter:
     def __init__(self, config: "CameraSegmenter.Config"):
         self.config = config
         self.frame = EgoFrame.square(config.size_m, config.resolution)
+        from ..raster import check_raster_size
+
+        check_raster_size(self.frame.shape, 16, 4.0, what=f"camera BEV of {config.size_m:g} m at "
+                          f"{config.resolution:g} m/px", key="segmenter.options.size_m")
 
     def segment(self, inputs: SensorInput) -> BEVRaster:
         return self.run(inputs).bev

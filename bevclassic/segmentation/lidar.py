@@ -97,6 +97,11 @@ class LidarSegmenter:
     def __init__(self, config: "LidarSegmenter.Config"):
         self.config = config
         self.frame = EgoFrame.square(config.size_m, config.resolution)
+        from ..raster import check_raster_size
+
+        # per-cell statistics, masks and the float layers of the BEV at once
+        check_raster_size(self.frame.shape, 16, 4.0, what=f"lidar BEV of {config.size_m:g} m at "
+                          f"{config.resolution:g} m/px", key="segmenter.options.size_m")
 
     def read(self, inputs: SensorInput) -> PointCloud:
         """The sample's sweep, with up to ``max_history`` earlier ones accumulated into its ego frame."""

@@ -739,6 +739,10 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
     # fewer numbers changes every later step of the same seed
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x70E1, STYLES.index(style)]))
     frame = MapFrame((0.0, 0.0, float(size_m), float(size_m)), resolution)
+    from ..raster import check_raster_size
+
+    # ~10 uint8 masks, the float32 obstacle, ground and terrain, and the 6-class map at the peak
+    check_raster_size(frame.shape, 1, 32.0, what=f"{size_m:g} m synthetic town at {resolution:g} m/px")
     cvs = _Canvas(frame)
     net = _road_network(rng, size_m, style)
     roundabouts = _roundabouts(rng, net, style)
