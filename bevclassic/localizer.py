@@ -199,14 +199,19 @@ class LocalizationResult:
 class WindowCache:
     """The retriever's index of the most recent map window, reused while samples share it.
 
-    Holds exactly one window (raster, grid, index) so memory stays at one window.
+    Holds exactly one window (raster, grid, index) so memory stays at one window, and
+    (``maps``) the map-level index of the most recent map, of which a window's index is a
+    view when the retriever supports it (:mod:`bevclassic.mapindex`).
     """
 
     def __init__(self):
+        from .mapindex import MapIndexStore
+
         self.key: tuple | None = None
         self.window: MapRaster | None = None
         self.grid: SearchGrid | None = None
         self.index: Any = None
+        self.maps = MapIndexStore()
 
     def get(self, key: tuple, build) -> tuple[MapRaster, SearchGrid, Any, bool]:
         """``(window, grid, index, reused)``; ``build()`` -> (window, grid, index) on a miss."""
@@ -309,17 +314,30 @@ class Localizer:
         """Load one sample of a :class:`~bevclassic.dataset.Dataset` and localize it.
 
         The retriever's index is kept for the most recent window and reused by the
-        next sample with the same map and window.
+        next sample with the same map and window. A retriever that indexes whole maps
+        (``prepare_map`` / ``view``) builds or loads its map's index once
+        (:class:`~bevclassic.mapindex.MapIndexStore`, cached on disk) and serves each
+        window as a view of it; ``timings["index"]`` is the time that took (0 when the
+        map's index was in memory already), ``timings["prepare"]`` the window's share.
         """
+        from .mapindex import supports_map_index
+
         inputs, history = load_inputs(dataset, sample, frames=self.config.frames)
-        key = (sample.map, dataset.window_bounds(sample), dataset.header.grid_cells)
-        prep = 0.0
+        grid = dataset.grid(sample)
+        key = (sample.map, grid)
+        prep = index_s = 0.0
 
         def build():
-            nonlocal prep
+            nonlocal prep, index_s
             window, grid = dataset.load_window(sample)
-            tp = time.perf_counter()
-            index = self.prepare(window, grid)
+            if supports_map_index(self.retriever):
+                map_index = self._cache.maps.get(dataset, sample.map, self.retriever, sample=sample)
+                index_s = self._cache.maps.build_s
+                tp = time.perf_counter()
+                index = self.retriever.view(map_index, grid)
+            else:
+                tp = time.perf_counter()
+                index = self.prepare(window, grid)
             prep = time.perf_counter() - tp
             return window, grid, index
 
@@ -328,7 +346,8 @@ class Localizer:
         window, grid, index, _ = self._cache.get(key, build)
         result = self.localize(inputs, window, grid, index=index, history=history)
         result.timings["prepare"] = prep
-        result.timings["total"] += prep
+        result.timings["index"] = index_s
+        result.timings["total"] += prep + index_s
         return result
 
 

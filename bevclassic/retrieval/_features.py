@@ -13,6 +13,7 @@ over ``w`` only.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -27,7 +28,7 @@ __all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapC
            "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "channel_structure_m2",
            "active_channels", "support_groups",
            "apply_support", "MARKING_CLASSES", "templates", "disc_mask",
-           "template_size"]
+           "template_size", "edge_halo_px"]
 
 
 @dataclass(frozen=True)
@@ -87,8 +88,30 @@ def _soft_edge(a: np.ndarray, valid: np.ndarray | None, sigma_px: float) -> np.n
         band *= cv2.erode(valid.astype(np.uint8), k).astype(np.float32)
     if sigma_px > 0:
         band = cv2.GaussianBlur(band, (0, 0), sigma_px)
-        band /= max(float(band.max()), 1e-6)
+        # a fixed scale (not the raster's own maximum), so that a map's channels are the
+        # same whether computed whole, in strips or per window
+        np.minimum(band * (1.0 / _edge_peak(float(sigma_px))), 1.0, out=band)
     return band
+
+
+@functools.lru_cache(maxsize=32)
+def _edge_peak(sigma_px: float) -> float:
+    """Peak of the softened band of a straight boundary (the scale of :func:`_soft_edge`)."""
+    import cv2
+
+    r = int(math.ceil(4 * sigma_px)) + 4
+    a8 = np.zeros((8, 2 * r), np.uint8)
+    a8[:, r:] = 1
+    k = np.ones((3, 3), np.uint8)
+    band = (cv2.dilate(a8, k) - cv2.erode(a8, k)).astype(np.float32)
+    return float(cv2.GaussianBlur(band, (0, 0), sigma_px).max())
+
+
+def edge_halo_px(specs: Sequence[ChannelSpec], edge_sigma_m: float, resolution: float) -> int:
+    """Raster pixels beyond a strip that its channels depend on (dilation plus blur reach)."""
+    if not any(s.edge for s in specs):
+        return 0
+    return int(math.ceil(4 * edge_sigma_m / resolution)) + 3
 
 
 def channel_stack(layers: np.ndarray, classes: Sequence[str], specs: Sequence[ChannelSpec], *,
@@ -165,11 +188,14 @@ class MapCanvas:
 
 
 def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequence[ChannelSpec], *,
-               resolution: float, pad: int, edge_sigma_m: float) -> MapCanvas:
+               resolution: float, pad: int, edge_sigma_m: float, strip_px: int = 512) -> MapCanvas:
     """Channels of ``window`` on a canvas covering ``window_bounds`` plus ``pad`` pixels.
 
     Map outside the raster is treated as empty (no class). The canvas origin is the
-    window's north-west corner minus the border, snapped to the map's pixel grid.
+    window's north-west corner minus the border, snapped to the map's pixel grid. The
+    raster is processed in strips of about ``strip_px`` raster rows (plus the reach of the
+    edge softening), so a city map never needs its channels at full resolution at once;
+    the result does not depend on the strip size.
     """
     f = _factor(resolution, window.resolution, "retrieval resolution")
     x0, y0, x1, y1 = (float(v) for v in window_bounds)
@@ -181,19 +207,27 @@ def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequenc
     cx0 = mx0 + round((x0 - pad * resolution - mx0) / res) * res
     cy1 = my1 + round((y1 + pad * resolution - my1) / res) * res
     frame = MapFrame((cx0, cy1 - nrows * resolution, cx0 + ncols * resolution, cy1), resolution)
-    feats = channel_stack(window.layers.astype(np.float32), window.classes, specs,
-                          resolution=res, edge_sigma_m=edge_sigma_m)
-    fine = np.zeros((len(specs) + 1, nrows * f, ncols * f), np.float32)
-    # paste the raster into the fine canvas at its pixel offset
+    out = np.zeros((len(specs) + 1, nrows, ncols), np.float32)
+    # the raster's pixel offset in the canvas at the raster's resolution
     c_off = int(round((mx0 - cx0) / res))
     r_off = int(round((cy1 - my1) / res))
-    H, W = feats.shape[1:]
-    r0, c0 = max(0, r_off), max(0, c_off)
-    r1, c1 = min(fine.shape[1], r_off + H), min(fine.shape[2], c_off + W)
-    if r1 > r0 and c1 > c0:
-        fine[:-1, r0:r1, c0:c1] = feats[:, r0 - r_off:r1 - r_off, c0 - c_off:c1 - c_off]
-        fine[-1, r0:r1, c0:c1] = 1.0
-    out = block_mean(fine, f)
+    H, W = window.layers.shape[1:]
+    c0, c1 = max(0, c_off), min(ncols * f, c_off + W)
+    halo = edge_halo_px(specs, edge_sigma_m, res)
+    step = max(1, strip_px // f)
+    for R0 in range(0, nrows, step):
+        R1 = min(nrows, R0 + step)
+        a0, a1 = max(0, R0 * f - r_off), min(H, R1 * f - r_off)  # raster rows in this strip
+        if a1 <= a0 or c1 <= c0:
+            continue
+        h0, h1 = max(0, a0 - halo), min(H, a1 + halo)
+        feats = channel_stack(window.layers[:, h0:h1].astype(np.float32), window.classes, specs,
+                              resolution=res, edge_sigma_m=edge_sigma_m)
+        buf = np.zeros((len(specs) + 1, (R1 - R0) * f, ncols * f), np.float32)
+        b0 = a0 + r_off - R0 * f
+        buf[:-1, b0:b0 + a1 - a0, c0:c1] = feats[:, a0 - h0:a1 - h0, c0 - c_off:c1 - c_off]
+        buf[-1, b0:b0 + a1 - a0, c0:c1] = 1.0
+        out[:, R0:R1] = block_mean(buf, f)
     return MapCanvas(out[:-1], frame, pad, out[-1])
 
 

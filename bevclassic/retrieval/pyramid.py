@@ -61,7 +61,7 @@ from ._ncc import (combine, fast_shape, local_normalize, masked_ncc_local, match
                    matched_filter_quarter, rspectrum)
 from .correlation import build_candidates, default_channels
 
-__all__ = ["PyramidRetriever", "PyramidIndex"]
+__all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,6 +167,55 @@ class PyramidIndex:
                          fine, final)
 
 
+@dataclass(frozen=True, eq=False)
+class PyramidMapIndex:
+    """The pyramid's channels of a whole map, computed once; every window is a view of it.
+
+    Each level's canvas covers the map bounds plus a border, on a lattice anchored at the
+    map's north-west corner. :meth:`PyramidRetriever.view` slices a window out of it (no
+    copy): the window's positions start at the first lattice point inside its north-west
+    corner (at most one level pixel in), and the map beyond the window's edge is the map
+    itself, not unknown. Only the coarse level's spectra are computed per window.
+
+    Attributes
+    ----------
+    channels : tuple of str
+    map_bounds : (x_min, y_min, x_max, y_max) of the map raster
+    coarse : LocalCanvas of the whitened coarse channels (``extra`` unused, 0)
+    fine, final : LocalCanvas of the fine and final channels
+    """
+
+    channels: tuple[str, ...]
+    map_bounds: tuple[float, float, float, float]
+    coarse: LocalCanvas
+    fine: LocalCanvas
+    final: LocalCanvas
+
+    method = "pyramid"
+    LEVELS = ("coarse", "fine", "final")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {}
+        for name in self.LEVELS:
+            c = getattr(self, name)
+            out[name], out[name + "_valid"] = c.channels, c.valid
+        return out
+
+    def meta(self) -> dict:
+        return {"method": self.method, "channels": list(self.channels), "map_bounds": list(self.map_bounds),
+                **{name: getattr(self, name).meta() for name in self.LEVELS}}
+
+    @classmethod
+    def from_arrays(cls, meta: dict, arrays: dict[str, np.ndarray]) -> "PyramidMapIndex":
+        levels = {name: LocalCanvas.from_meta(meta[name], arrays[name], arrays[name + "_valid"])
+                  for name in cls.LEVELS}
+        return cls(tuple(meta["channels"]), tuple(meta["map_bounds"]), **levels)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.arrays().values())
+
+
 @register("retriever", "pyramid")
 class PyramidRetriever:
     """Coarse exhaustive matched filter -> peaks -> exact masked NCC locally -> re-rank (the default)."""
@@ -248,6 +297,8 @@ class PyramidRetriever:
                 if getattr(self, name) < 0:
                     raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
+    map_index_class = PyramidMapIndex
+
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
         self.specs = F.parse_channels(self.config.channels, where="retriever[pyramid].channels")
@@ -265,6 +316,44 @@ class PyramidRetriever:
         final = self._local_canvas(window, grid, cfg.final_resolution, cfg.final_search_m,
                                    cfg.final_edge_sigma_m)
         return PyramidIndex.build(grid, [s.name for s in self.specs], white, coarse.frame, coarse.pad, fine, final)
+
+    def prepare_map(self, map_raster: MapRaster) -> PyramidMapIndex:
+        """Every level's channels over the whole map (:class:`PyramidMapIndex`), for :meth:`view`."""
+        cfg = self.config
+        sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+        bounds = map_raster.frame.bounds
+        # one pixel more border than a window needs: a view's origin may sit a pixel in
+        coarse = F.map_canvas(map_raster, bounds, self.specs, resolution=cfg.coarse_resolution, pad=sc // 2 + 1,
+                              edge_sigma_m=cfg.coarse_edge_sigma_m)
+        disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
+        white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
+        levels = {"coarse": LocalCanvas(white.astype(np.float32), coarse.valid, coarse.frame, coarse.pad, 0)}
+        for name, res, reach, sigma in (("fine", cfg.fine_resolution, self._fine_reach_m(), cfg.edge_sigma_m),
+                                        ("final", cfg.final_resolution, cfg.final_search_m,
+                                         cfg.final_edge_sigma_m)):
+            size = F.template_size(res, cfg.radius_m)
+            extra = int(math.ceil(reach / res)) + 1
+            c = F.map_canvas(map_raster, bounds, self.specs, resolution=res, pad=size // 2 + extra + 1,
+                             edge_sigma_m=sigma)
+            levels[name] = LocalCanvas(c.channels, c.valid, c.frame, c.pad, extra)
+        return PyramidMapIndex(tuple(s.name for s in self.specs), tuple(bounds), **levels)
+
+    def view(self, map_index: PyramidMapIndex, grid: SearchGrid) -> PyramidIndex:
+        """The index of one window, sliced out of :meth:`prepare_map` (no rebuild)."""
+        cfg = self.config
+        C.check_channels(map_index.channels, [s.name for s in self.specs])
+        mx0, my0, mx1, my1 = map_index.map_bounds
+        x0, y0, x1, y1 = grid.window
+        if x0 < mx0 - 1e-6 or y0 < my0 - 1e-6 or x1 > mx1 + 1e-6 or y1 > my1 + 1e-6:
+            raise InputError(f"window {list(grid.window)} is not inside the indexed map {list(map_index.map_bounds)}",
+                             key="window")
+        sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+        coarse, _ = _window_slice(map_index.coarse, grid, sc // 2, 0)
+        fine, _ = _window_slice(map_index.fine, grid, F.template_size(cfg.fine_resolution, cfg.radius_m) // 2,
+                                int(math.ceil(self._fine_reach_m() / cfg.fine_resolution)) + 1)
+        final, _ = _window_slice(map_index.final, grid, F.template_size(cfg.final_resolution, cfg.radius_m) // 2,
+                                 int(math.ceil(cfg.final_search_m / cfg.final_resolution)) + 1)
+        return PyramidIndex.build(grid, map_index.channels, coarse.channels, coarse.frame, coarse.pad, fine, final)
 
     def _fine_reach_m(self) -> float:
         cfg = self.config
@@ -511,3 +600,27 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
+
+
+def _window_slice(level: LocalCanvas, grid: SearchGrid, half: int, extra: int) -> tuple[LocalCanvas, int]:
+    """The part of a map-level canvas a window needs: positions from the first lattice point
+    inside the window's north-west corner, a border of ``half + extra`` pixels (a view)."""
+    res = level.frame.resolution
+    if extra > level.extra:
+        raise InputError(f"map index was built for a {level.extra - 1} px local search, this retriever needs "
+                         f"{extra - 1} px; rebuild it", key="search_m")
+    bx0, _, _, by1 = level.frame.bounds
+    x0, y0, x1, y1 = grid.window
+    # lattice index (from the canvas corner) of the first position inside the window
+    j0 = int(math.ceil((x0 - bx0) / res - 1e-6))
+    i0 = int(math.ceil((by1 - y1) / res - 1e-6))
+    h = int(math.floor((by1 - i0 * res - y0) / res + 1e-6)) + 1
+    w = int(math.floor((x1 - bx0 - j0 * res) / res + 1e-6)) + 1
+    pad = half + extra
+    r0, c0 = i0 - pad, j0 - pad
+    r1, c1 = i0 + h - 1 + pad, j0 + w - 1 + pad  # as a per-window canvas: positions - 1 + 2 pad
+    H, W = level.valid.shape
+    if r0 < 0 or c0 < 0 or r1 > H or c1 > W:
+        raise InputError(f"window {list(grid.window)} reaches past the map index's border", key="window")
+    frame = MapFrame((bx0 + c0 * res, by1 - r1 * res, bx0 + c1 * res, by1 - r0 * res), res)
+    return LocalCanvas(level.channels[:, r0:r1, c0:c1], level.valid[r0:r1, c0:c1], frame, pad, extra), pad

@@ -1,0 +1,97 @@
+"""``bevclassic index MAP_OR_DATASET``: build the retrieval index of a map ahead of time.
+
+For a dataset, every map it uses is indexed into the cache folder that ``bevclassic
+eval`` reads (``--out`` another folder; point ``BEVCLASSIC_INDEX_CACHE`` at it). For
+one map (``maps/NAME.png`` with its sidecar), ``--out FILE`` names the file. The index
+is keyed by the map file's bytes and the preset's retriever configuration: build it
+with the same ``--preset`` / ``--set`` as the evaluation that will use it.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(p):
+    p.add_argument("target", metavar="MAP_OR_DATASET",
+                   help="a dataset folder, or a base-map PNG with its .json sidecar")
+    p.add_argument("--out", help="dataset: cache folder (default: the one eval reads, "
+                                 "<dataset>/.cache/index or $BEVCLASSIC_INDEX_CACHE); map: the .npz file")
+    p.add_argument("--preset", default=None, help="preset name or JSON config file whose retriever is indexed")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, as in `bevclassic eval` (e.g. --set "
+                        "retriever.options.coarse_resolution=8)")
+    p.add_argument("--force", action="store_true", help="rebuild even when a valid index exists")
+
+
+def run(args) -> int:
+    from .. import mapindex as MI
+    from ..config import parse_overrides
+    from ..errors import ConfigError, InputError
+    from ..localizer import Localizer
+    from ..presets import resolve
+
+    try:
+        _, config = resolve(args.preset, parse_overrides(args.overrides))
+        retriever = Localizer(config).retriever
+    except ConfigError as e:
+        print(f"bevclassic index: error: {e}", file=sys.stderr)
+        return 2
+    if not MI.supports_map_index(retriever):
+        print(f"bevclassic index: error: retriever {type(retriever).__name__} is prepared per window and has "
+              "no map index", file=sys.stderr)
+        return 2
+    target = Path(args.target)
+    if target.is_dir():
+        from ..dataset import Dataset
+
+        ds = Dataset(target)
+        folder = Path(args.out) if args.out else MI.cache_dir(ds.root)
+        jobs = [(m, ds.path(m), MI.cache_file(folder, m, MI.index_key(ds.path(m), ds.classes, retriever)))
+                for m in dict.fromkeys(s.map for s in ds)]
+        load = lambda m: ds.load_map(m)  # noqa: E731
+        classes = ds.classes
+    elif target.suffix.lower() == ".png":
+        if not args.out:
+            print("bevclassic index: error: --out FILE is required for a single map", file=sys.stderr)
+            return 2
+        from ..raster import CLASSES
+
+        classes = CLASSES
+        jobs = [(target.name, target, Path(args.out))]
+        load = lambda m: _load_map_png(target, classes)  # noqa: E731
+    else:
+        print(f"bevclassic index: error: {target} is neither a dataset folder nor a .png map", file=sys.stderr)
+        return 2
+    for name, png, out in jobs:
+        key = MI.index_key(png, classes, retriever)
+        if not args.force and out.is_file():
+            try:
+                MI.load_index(out, retriever.map_index_class, key=key)
+                print(f"{name}: up to date  {out}")
+                continue
+            except InputError as e:
+                print(f"{name}: rebuilding ({e})", file=sys.stderr)
+        t0 = time.perf_counter()
+        index = MI.build_index(retriever, load(name))
+        MI.save_index(out, index, key)
+        print(f"{name}: built in {time.perf_counter() - t0:.1f} s, {index.nbytes / 1e6:.0f} MB  {out}")
+    return 0
+
+
+def _load_map_png(png: Path, classes):
+    from ..dataset import _bounds, _num, load_json
+    from ..errors import DatasetError
+    from ..geometry import MapFrame
+    from ..raster import MapRaster, read_bitmask_png
+
+    side = png.with_suffix(".json")
+    d = load_json(side, what="georeference sidecar", error=DatasetError)
+    frame = MapFrame(_bounds(d.get("bounds"), file=side, line=None, key="bounds"),
+                     _num(d.get("resolution_m"), file=side, line=None, key="resolution_m", positive=True))
+    layers = read_bitmask_png(png, len(classes))
+    if layers.shape[1:] != frame.shape:
+        raise DatasetError(f"raster is {layers.shape[2]} x {layers.shape[1]} px but its sidecar needs "
+                           f"{frame.shape[1]} x {frame.shape[0]}", file=png)
+    return MapRaster(layers, tuple(classes), frame)

@@ -1,0 +1,241 @@
+"""One retrieval index per map: built once, saved, memory-mapped, served to every window.
+
+A retriever that can index a whole map has ``prepare_map(map_raster) -> index`` and
+``view(index, grid) -> window index`` (a slice of the map-level arrays, not a rebuild);
+the others are prepared per window as before. An index file is an uncompressed ``.npz``
+whose metadata holds a *key*: the SHA-256 of the map raster, its georeference sidecar,
+the class list, the retriever's name and full configuration and :data:`INDEX_VERSION`.
+A file whose key, version or arrays do not match is never used: the cache rebuilds it,
+an explicitly named file raises :class:`~bevclassic.errors.InputError`. Arrays are read
+with ``mmap`` (each array of the zip is stored uncompressed at a known offset), so
+several worker processes that load the same file share its pages.
+
+Cache folder: ``$BEVCLASSIC_INDEX_CACHE`` if set, else ``<dataset>/.cache/index``; when
+it cannot be written, the index is built in memory for this process only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .raster import MapRaster
+
+__all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "load_index", "build_index",
+           "cache_dir", "MapIndexStore"]
+
+#: bump whenever the arrays an index holds, or how they are computed, change
+INDEX_VERSION = 1
+_FORMAT = "bevclassic-map-index"
+
+
+def supports_map_index(retriever) -> bool:
+    return hasattr(retriever, "prepare_map") and hasattr(retriever, "view")
+
+
+def retriever_identity(retriever) -> dict:
+    """Name and complete configuration of a retriever (defaults included), for the key."""
+    cfg = getattr(retriever, "config", None)
+    conf = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else repr(cfg)
+    return {"class": f"{type(retriever).__module__}.{type(retriever).__qualname__}", "config": conf}
+
+
+def index_key(map_png: str | Path, classes, retriever) -> str:
+    """SHA-256 of the map's raster and sidecar bytes, classes, retriever config and version."""
+    png = Path(map_png)
+    h = hashlib.sha256()
+    for part in (png, png.with_suffix(".json")):
+        h.update(part.read_bytes() if part.is_file() else b"<none>")
+        h.update(b"\0")
+    h.update(json.dumps({"classes": list(classes), "retriever": retriever_identity(retriever),
+                         "version": INDEX_VERSION}, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def build_index(retriever, map_raster: MapRaster):
+    return retriever.prepare_map(map_raster)
+
+
+def save_index(path: str | Path, index, key: str) -> Path:
+    """Write ``index`` (its ``meta()`` and ``arrays()``) with ``key``; atomic (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {k: np.ascontiguousarray(v) for k, v in index.arrays().items()}
+    meta = {"format": _FORMAT, "version": INDEX_VERSION, "key": key, "index": index.meta(),
+            "arrays": {k: [list(v.shape), v.dtype.str] for k, v in arrays.items()}}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; the cache is shared by workers and users
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: bool = True):
+    """Read an index written by :func:`save_index`.
+
+    Raises InputError naming the file when it is not an index, was written by another
+    version, holds arrays other than its metadata promises, or (with ``key``) was built
+    for another map or configuration.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("map index file not found", file=path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            meta = json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+            infos = {i.filename[:-4]: i for i in z.infolist() if i.filename.endswith(".npy")}
+            if meta.get("format") != _FORMAT:
+                raise InputError("not a bevclassic map index", file=path, key="format")
+            if meta.get("version") != INDEX_VERSION:
+                raise InputError(f"map index version {meta.get('version')} (this code reads {INDEX_VERSION}): "
+                                 "stale, rebuild it with `bevclassic index`", file=path, key="version")
+            if key is not None and meta.get("key") != key:
+                raise InputError("map index was built for another map file or retriever configuration: "
+                                 "stale, rebuild it with `bevclassic index`", file=path, key="key")
+            arrays = {}
+            for name, (shape, dtype) in meta["arrays"].items():
+                info = infos.get(name)
+                if info is None:
+                    raise InputError(f"map index lacks array {name!r}", file=path, key=name)
+                arrays[name] = _read_member(path, z, info, mmap=mmap)
+                if list(arrays[name].shape) != list(shape) or arrays[name].dtype.str != dtype:
+                    raise InputError(f"array {name!r} is {arrays[name].shape} {arrays[name].dtype}, its "
+                                     f"metadata says {tuple(shape)} {dtype}: corrupt", file=path, key=name)
+    except InputError:
+        raise
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError, json.JSONDecodeError, EOFError) as e:
+        raise InputError(f"corrupt map index ({type(e).__name__}: {e})", file=path) from None
+    if meta["index"].get("method") != index_cls.method:
+        raise InputError(f"map index was built by retriever '{meta['index'].get('method')}', "
+                         f"not '{index_cls.method}'", file=path, key="method")
+    return index_cls.from_arrays(meta["index"], arrays), meta
+
+
+def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo, *, mmap: bool) -> np.ndarray:
+    """One ``.npy`` member: memory-mapped when stored uncompressed, else read."""
+    if not mmap or info.compress_type != zipfile.ZIP_STORED:
+        with z.open(info) as fh:
+            return np.load(fh, allow_pickle=False)
+    with open(path, "rb") as fh:
+        fh.seek(info.header_offset)
+        local = fh.read(30)
+        if local[:4] != b"PK\x03\x04":
+            raise ValueError(f"bad local header of {info.filename}")
+        name_len, extra_len = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
+        start = info.header_offset + 30 + name_len + extra_len
+        fh.seek(start)
+        version = np.lib.format.read_magic(fh)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(fh)
+        offset = fh.tell()
+    if offset - start + int(np.prod(shape)) * dtype.itemsize > info.file_size:
+        raise ValueError(f"{info.filename} is shorter than its header says")
+    if int(np.prod(shape)) == 0:
+        return np.zeros(shape, dtype)
+    return np.memmap(path, dtype=dtype, mode="r", shape=tuple(shape), order="F" if fortran else "C",
+                     offset=offset)
+
+
+def cache_dir(dataset_root: str | Path) -> Path:
+    env = os.environ.get("BEVCLASSIC_INDEX_CACHE")
+    return Path(env) if env else Path(dataset_root) / ".cache" / "index"
+
+
+def cache_file(folder: str | Path, map_rel: str, key: str) -> Path:
+    return Path(folder) / f"{Path(map_rel).stem}-{key[:20]}.npz"
+
+
+class MapIndexStore:
+    """The map-level index of the most recent map (one at a time: memory stays at one map).
+
+    ``get(dataset, map_rel, retriever)`` loads it from the cache folder, or builds it and
+    saves it there. A cached file that is stale or corrupt is rebuilt and replaced.
+    ``last`` records what happened on the most recent call: ``"memory"``, ``"loaded"``,
+    ``"built"`` (saved) or ``"built-unsaved"``; ``build_s`` the seconds spent.
+    """
+
+    def __init__(self, folder: str | Path | None = None):
+        self.folder = None if folder is None else Path(folder)
+        self.key: str | None = None
+        self.index: Any = None
+        self.last = ""
+        self.build_s = 0.0
+
+    def get(self, dataset, map_rel: str, retriever, *, sample=None):
+        import time
+
+        t0 = time.perf_counter()
+        key = index_key(dataset.path(map_rel), dataset.classes, retriever)
+        if key == self.key:
+            self.last, self.build_s = "memory", 0.0
+            return self.index
+        self.key = self.index = None  # one map at a time
+        folder = self.folder or cache_dir(dataset.root)
+        path = cache_file(folder, map_rel, key)
+        index = None
+        if path.is_file():
+            try:
+                index, _ = load_index(path, _index_class(retriever), key=key)
+                self.last = "loaded"
+            except InputError:
+                index = None  # stale or corrupt: rebuilt and replaced below
+        if index is None:
+            with _build_lock(path):
+                try:  # another process may have built it while this one waited
+                    index, _ = load_index(path, _index_class(retriever), key=key)
+                    self.last = "loaded"
+                except InputError:
+                    index = build_index(retriever, dataset.load_map(map_rel, sample=sample))
+                    try:
+                        save_index(path, index, key)
+                        index, _ = load_index(path, _index_class(retriever), key=key)  # mmap: pages shared
+                        self.last = "built"
+                    except OSError:
+                        self.last = "built-unsaved"
+        self.key, self.index = key, index
+        self.build_s = time.perf_counter() - t0
+        return index
+
+
+class _build_lock:
+    """An exclusive lock beside ``path`` while one process builds it (others wait, then load);
+    no lock where the folder cannot be written or ``fcntl`` is missing."""
+
+    def __init__(self, path: Path):
+        self.path = Path(str(path) + ".lock")
+        self.fh = None
+
+    def __enter__(self):
+        try:
+            import fcntl
+
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.fh = open(self.path, "a")
+            fcntl.flock(self.fh, fcntl.LOCK_EX)
+        except (ImportError, OSError):
+            self.fh = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.fh is not None:
+            self.fh.close()  # closing releases the lock
+
+
+def _index_class(retriever):
+    cls = getattr(retriever, "map_index_class", None)
+    if cls is None:
+        raise TypeError(f"{type(retriever).__name__} has no map_index_class")
+    return cls

@@ -1,0 +1,142 @@
+"""CPU per query by stage, a baseline tree beside this one, in one run -> eval/results/speed.md.
+
+Each tree localizes the same samples with the same preset in its own subprocess
+(``PYTHONPATH`` = the tree), one core (OpenCV and BLAS threads off), and the localizer's
+stage clock is ``time.process_time`` instead of the wall clock, so ``segment``,
+``prepare``, ``retrieve``, ``align`` and ``total`` are CPU seconds of this process. The
+trees run one after the other, the baseline first, in chunks of ``--chunk`` samples
+alternating between the trees, so a drift of the machine's load hits both alike.
+The one-time build of a map's index (this tree) is reported separately.
+
+Usage::
+
+    python eval/bench_speed.py --dataset DATA --base /tmp/speed-base --out eval/results/speed.md
+    python eval/bench_speed.py --dataset DATA --profile /tmp/prof.txt   # cProfile of this tree only
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+STAGES = ("segment", "prepare", "retrieve", "align", "total")
+
+
+def _worker(dataset: str, ids: list[str], preset: str) -> list[dict]:
+    """Localize ``ids`` in this interpreter's bevclassic; one record per sample."""
+    import time
+    import types
+
+    import cv2
+
+    cv2.setNumThreads(1)
+    import bevclassic.localizer as L
+    from bevclassic.dataset import Dataset
+    from bevclassic.presets import resolve
+
+    L.time = types.SimpleNamespace(perf_counter=time.process_time)  # the stage clock: CPU seconds
+    ds = Dataset(dataset)
+    _, cfg = resolve(preset)
+    t0 = time.process_time()
+    loc = L.Localizer(cfg)
+    out = []
+    for sid in ids:
+        s = ds[sid]
+        r = loc.localize_sample(ds, s)
+        grid = ds.grid(s)
+        truth = (s.pose.x, s.pose.y)
+        err = float(np.hypot(r.pose.x - truth[0], r.pose.y - truth[1])) if r.ok else float("inf")
+        out.append({"id": sid, **{k: float(r.timings.get(k, 0.0)) for k in STAGES},
+                    "top1": r.cell == grid.cell_of(truth), "err": err})
+    out.append({"_setup_s": time.process_time() - t0})
+    return out
+
+
+def _run_tree(tree: str, dataset: str, ids: list[str], preset: str) -> list[dict]:
+    env = dict(os.environ, PYTHONPATH=tree, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+               MKL_NUM_THREADS="1")
+    code = ("import json, sys; sys.path.insert(0, %r); from bench_speed import _worker; "
+            "print(json.dumps(_worker(%r, %r, %r)))" % (str(REPO / "eval"), dataset, ids, preset))
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _summary(recs: list[dict]) -> dict:
+    rows = [r for r in recs if "id" in r]
+    s = {k: 1000 * float(np.median([r[k] for r in rows])) for k in STAGES}
+    s["mean_total"] = 1000 * float(np.mean([r["total"] for r in rows]))
+    s["top1"] = 100 * float(np.mean([r["top1"] for r in rows]))
+    s["r1"] = 100 * float(np.mean([r["err"] <= 1.0 for r in rows]))
+    s["r2"] = 100 * float(np.mean([r["err"] <= 2.0 for r in rows]))
+    return s
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", required=True, nargs="+", help="dataset folder(s)")
+    p.add_argument("--base", help="baseline tree (e.g. a git worktree of main)")
+    p.add_argument("--preset", default="fast")
+    p.add_argument("--limit", type=int, default=40, help="samples per dataset")
+    p.add_argument("--chunk", type=int, default=20, help="samples per subprocess, trees alternating")
+    p.add_argument("--out", default="-")
+    p.add_argument("--profile", help="write a cProfile top-functions summary of this tree here")
+    a = p.parse_args(argv)
+
+    from bevclassic.dataset import Dataset
+
+    jobs = [(d, s.id) for d in a.dataset for s in list(Dataset(d))[:a.limit]]
+    if a.profile:
+        import cProfile
+        import io
+        import pstats
+
+        prof = cProfile.Profile()
+        prof.enable()
+        for d in a.dataset:
+            _worker(d, [i for dd, i in jobs if dd == d], a.preset)
+        prof.disable()
+        buf = io.StringIO()
+        st = pstats.Stats(prof, stream=buf).sort_stats("tottime")
+        st.print_stats(25)
+        st.sort_stats("cumulative").print_stats(40)
+        Path(a.profile).write_text(buf.getvalue())
+        return 0
+    trees = {"after": str(REPO)} if not a.base else {"before": a.base, "after": str(REPO)}
+    recs = {k: [] for k in trees}
+    for i in range(0, len(jobs), a.chunk):
+        part = jobs[i:i + a.chunk]
+        for name, tree in trees.items():
+            for d in dict.fromkeys(dd for dd, _ in part):
+                recs[name] += _run_tree(tree, d, [sid for dd, sid in part if dd == d], a.preset)
+    summ = {k: _summary(v) for k, v in recs.items()}
+    cmd = "python eval/bench_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    lines = [f"Command: `{cmd}`", "",
+             f"{len(jobs)} samples, preset `{a.preset}`, one core; CPU ms per query (median over samples; "
+             "`total` also as mean).", "",
+             "| tree | segment | prepare | retrieve | align | total (median) | total (mean) | top-1x1 % | R@1m % | R@2m % |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for k, s in summ.items():
+        lines.append(f"| {k} | {s['segment']:.1f} | {s['prepare']:.1f} | {s['retrieve']:.1f} | {s['align']:.1f} | "
+                     f"{s['total']:.1f} | {s['mean_total']:.1f} | {s['top1']:.1f} | {s['r1']:.1f} | {s['r2']:.1f} |")
+    if "before" in summ:
+        b, n = summ["before"], summ["after"]
+        lines.append("| after / before | " + " | ".join(
+            f"{n[k] / b[k]:.2f}" if b[k] > 0.05 else "-" for k in ("segment", "prepare", "retrieve", "align", "total",
+                                                                 "mean_total")) + " | | | |")
+    text = "\n".join(lines) + "\n"
+    if a.out == "-":
+        print(text)
+    else:
+        Path(a.out).write_text(text)
+        Path(a.out).with_suffix(".json").write_text(json.dumps(recs))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
