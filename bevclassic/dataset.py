@@ -91,13 +91,21 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
 # --- data model ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DatasetHeader:
+    """``dataset.json``: the classes and how each window is cut into cells: ``grid_cells x
+    grid_cells`` equal cells, or (``cell_m`` set) cells of a fixed edge in metres."""
+
     classes: tuple[str, ...] = CLASSES
     grid_cells: int = 10
     version: int = FORMAT_VERSION
+    cell_m: float | None = None
 
     def to_dict(self) -> dict:
-        return {"format": FORMAT_NAME, "version": self.version, "classes": list(self.classes),
-                "grid_cells": self.grid_cells}
+        d = {"format": FORMAT_NAME, "version": self.version, "classes": list(self.classes)}
+        if self.cell_m is not None:
+            d["cell_m"] = self.cell_m
+        else:
+            d["grid_cells"] = self.grid_cells
+        return d
 
 
 @dataclass(frozen=True)
@@ -286,7 +294,12 @@ class Dataset:
         cells = d.get("grid_cells", 10)
         if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
             raise DatasetError(f"must be a positive integer, got {cells!r}", file=path, key="grid_cells")
-        return DatasetHeader(tuple(classes), cells, FORMAT_VERSION)
+        cell_m = d.get("cell_m")
+        if cell_m is not None:
+            if "grid_cells" in d:
+                raise DatasetError("give grid_cells or cell_m, not both", file=path, key="cell_m")
+            cell_m = _num(cell_m, file=path, line=None, key="cell_m", positive=True)
+        return DatasetHeader(tuple(classes), cells, FORMAT_VERSION, cell_m)
 
     # -- access ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -359,7 +372,17 @@ class Dataset:
         return sample.window
 
     def grid(self, sample: Sample) -> SearchGrid:
-        return SearchGrid(self.window_bounds(sample), self.header.grid_cells)
+        """The sample's search grid: its window (default: the whole map) cut into
+        ``grid_cells x grid_cells`` cells, or into cells of ``cell_m`` when the header has it."""
+        bounds = self.window_bounds(sample)
+        if self.header.cell_m is None:
+            return SearchGrid(bounds, self.header.grid_cells)
+        try:
+            return SearchGrid.of_cell_size(bounds, self.header.cell_m)
+        except ValueError as e:
+            where = (dict(file=self.root / "samples.jsonl", line=sample.line, key="window") if sample.window
+                     else dict(file=self.path(sample.map).with_suffix(".json"), key="bounds"))
+            raise DatasetError(f"{e} (dataset.json cell_m)", **where) from None
 
     def load_window(self, sample: Sample) -> tuple[MapRaster, SearchGrid]:
         """The map crop covering the sample's search window, and the window's grid."""

@@ -1,7 +1,8 @@
 """The search window and its grid of cells (the coarse stage's answer space).
 
-The window (paper: 500 m x 500 m) is cut into ``n x n`` equal cells (paper: 10 x 10
-cells of 50 m). Row 0 is the north edge, column 0 the west edge, like the map.
+The window (paper: 500 m x 500 m) is cut into ``rows x cols`` equal cells (paper: 10 x 10
+cells of 50 m; a whole city map with cells of a fixed size has rows != cols). Row 0 is
+the north edge, column 0 the west edge, like the map.
 """
 from __future__ import annotations
 
@@ -15,25 +16,59 @@ __all__ = ["SearchGrid"]
 
 @dataclass(frozen=True)
 class SearchGrid:
-    """A search window in world metres cut into ``cells x cells`` equal cells."""
+    """A search window in world metres cut into ``rows x cols`` equal cells.
+
+    ``cells`` is an int (a square grid, ``cells x cells``) or ``(rows, cols)``; a square
+    ``(n, n)`` is stored as ``n``.
+    """
 
     window: tuple[float, float, float, float]
-    cells: int = 10
+    cells: int | tuple[int, int] = 10
 
     def __post_init__(self):
         w = tuple(float(v) for v in self.window)
         if len(w) != 4 or not all(math.isfinite(v) for v in w) or not (w[2] > w[0] and w[3] > w[1]):
             raise ValueError(f"window must be finite [x_min, y_min, x_max, y_max], got {self.window!r}")
-        if not isinstance(self.cells, (int, np.integer)) or self.cells < 1:
-            raise ValueError(f"cells must be a positive integer, got {self.cells!r}")
+        shape = tuple(self.cells) if isinstance(self.cells, (tuple, list)) else (self.cells, self.cells)
+        if len(shape) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
+                                      for v in shape):
+            raise ValueError(f"cells must be a positive integer or (rows, cols), got {self.cells!r}")
         object.__setattr__(self, "window", w)
-        object.__setattr__(self, "cells", int(self.cells))
+        r, c = int(shape[0]), int(shape[1])
+        object.__setattr__(self, "cells", r if r == c else (r, c))
+
+    @classmethod
+    def of_cell_size(cls, window, cell_m: float) -> "SearchGrid":
+        """Cells of a fixed edge ``cell_m``: ``round(height / cell_m)`` rows x ``round(width /
+        cell_m)`` columns. Raises ValueError unless both edges are whole multiples of it."""
+        x0, y0, x1, y1 = (float(v) for v in window)
+        if not (math.isfinite(cell_m) and cell_m > 0):
+            raise ValueError(f"cell_m must be a positive number, got {cell_m!r}")
+        rows, cols = round((y1 - y0) / cell_m), round((x1 - x0) / cell_m)
+        for edge, n in ((y1 - y0, rows), (x1 - x0, cols)):
+            if n < 1 or abs(edge - n * cell_m) > 1e-6 * max(1.0, edge):
+                raise ValueError(f"window {[x0, y0, x1, y1]} edge {edge:g} m is not a whole multiple of "
+                                 f"cell_m {cell_m:g} m")
+        return cls((x0, y0, x1, y1), (rows, cols))
+
+    @property
+    def rows(self) -> int:
+        return self.cells if isinstance(self.cells, int) else self.cells[0]
+
+    @property
+    def cols(self) -> int:
+        return self.cells if isinstance(self.cells, int) else self.cells[1]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols), the shape of every per-cell array (``cell_scores``)."""
+        return (self.rows, self.cols)
 
     @property
     def cell_size(self) -> tuple[float, float]:
         """(width along x, height along y) of one cell, metres."""
         x0, y0, x1, y1 = self.window
-        return ((x1 - x0) / self.cells, (y1 - y0) / self.cells)
+        return ((x1 - x0) / self.cols, (y1 - y0) / self.rows)
 
     def cell_of(self, xy) -> tuple[int, int]:
         """(row, col) of the cell holding world point ``xy``; points on the window's far
@@ -58,9 +93,8 @@ class SearchGrid:
         if not clip and np.any((xy[..., 0] < x0) | (xy[..., 0] > x1) | (xy[..., 1] < y0) | (xy[..., 1] > y1)):
             raise ValueError(f"points outside the window {self.window}")
         cw, ch = self.cell_size
-        n = self.cells
-        cols = np.clip(np.floor((xy[..., 0] - x0) / cw + 1e-9), 0, n - 1)
-        rows = np.clip(np.floor((y1 - xy[..., 1]) / ch + 1e-9), 0, n - 1)
+        cols = np.clip(np.floor((xy[..., 0] - x0) / cw + 1e-9), 0, self.cols - 1)
+        rows = np.clip(np.floor((y1 - xy[..., 1]) / ch + 1e-9), 0, self.rows - 1)
         return np.stack([rows, cols], -1).astype(int)
 
     def contains(self, xy) -> bool:
@@ -81,28 +115,28 @@ class SearchGrid:
         """Bounds of the (2r+1) x (2r+1) block of cells around (row, col), clipped at the
         window edge (the block shrinks; scale is never changed)."""
         self._check(row, col)
-        r0, r1 = max(0, row - radius), min(self.cells - 1, row + radius)
-        c0, c1 = max(0, col - radius), min(self.cells - 1, col + radius)
+        r0, r1 = max(0, row - radius), min(self.rows - 1, row + radius)
+        c0, c1 = max(0, col - radius), min(self.cols - 1, col + radius)
         a = self.cell_bounds(r1, c0)
         b = self.cell_bounds(r0, c1)
         return (a[0], a[1], b[2], b[3])
 
     def neighbours(self, row: int, col: int, radius: int = 1) -> list[tuple[int, int]]:
         self._check(row, col)
-        return [(r, c) for r in range(max(0, row - radius), min(self.cells, row + radius + 1))
-                for c in range(max(0, col - radius), min(self.cells, col + radius + 1))]
+        return [(r, c) for r in range(max(0, row - radius), min(self.rows, row + radius + 1))
+                for c in range(max(0, col - radius), min(self.cols, col + radius + 1))]
 
     def all_cells(self) -> list[tuple[int, int]]:
-        return [(r, c) for r in range(self.cells) for c in range(self.cells)]
+        return [(r, c) for r in range(self.rows) for c in range(self.cols)]
 
     def cell_index(self, row: int, col: int) -> int:
-        """Flat index ``row * cells + col`` (the learned retriever's logit index)."""
+        """Flat index ``row * cols + col`` (the learned retriever's logit index)."""
         self._check(row, col)
-        return row * self.cells + col
+        return row * self.cols + col
 
     def _check(self, row, col):
-        if not (0 <= row < self.cells and 0 <= col < self.cells):
-            raise ValueError(f"cell ({row}, {col}) outside a {self.cells} x {self.cells} grid")
+        if not (0 <= row < self.rows and 0 <= col < self.cols):
+            raise ValueError(f"cell ({row}, {col}) outside a {self.rows} x {self.cols} grid")
 
     @staticmethod
     def cells_within(a: tuple[int, int], b: tuple[int, int], radius: int = 1) -> bool:

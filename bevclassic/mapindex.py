@@ -33,7 +33,7 @@ __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "lo
            "cache_dir", "MapIndexStore"]
 
 #: bump whenever the arrays an index holds, or how they are computed, change
-INDEX_VERSION = 1
+INDEX_VERSION = 2
 _FORMAT = "bevclassic-map-index"
 
 
@@ -121,7 +121,10 @@ def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: boo
     if meta["index"].get("method") != index_cls.method:
         raise InputError(f"map index was built by retriever '{meta['index'].get('method')}', "
                          f"not '{index_cls.method}'", file=path, key="method")
-    return index_cls.from_arrays(meta["index"], arrays), meta
+    try:
+        return index_cls.from_arrays(meta["index"], arrays), meta
+    except KeyError as e:
+        raise InputError(f"map index lacks {e}: corrupt or stale, rebuild it", file=path) from None
 
 
 def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo, *, mmap: bool) -> np.ndarray:

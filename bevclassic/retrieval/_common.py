@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..geometry import MapFrame, wrap_angle
 from ..grid import SearchGrid
 from ..raster import BEVRaster
+from ..stages import Retrieval
 
 __all__ = ["Positions", "cell_pool", "top_cells", "margin_of", "nms_peaks", "heading_modes", "parabola",
            "peak_offset", "save_npz", "load_npz", "valid_fraction"]
@@ -88,9 +89,8 @@ def cell_of_point(grid: SearchGrid, xy) -> tuple[int, int]:
 
 
 def cell_pool(surface: np.ndarray, pos: Positions) -> np.ndarray:
-    """Max of a (h, w) surface within each grid cell -> (n, n); -inf for cells without positions."""
-    n = pos.grid.cells
-    out = np.full((n, n), -np.inf)
+    """Max of a (h, w) surface within each grid cell -> (rows, cols); -inf for cells without positions."""
+    out = np.full(pos.grid.shape, -np.inf)
     r_starts = np.flatnonzero(np.r_[True, np.diff(pos.cell_rows) != 0])
     c_starts = np.flatnonzero(np.r_[True, np.diff(pos.cell_cols) != 0])
     pooled = np.maximum.reduceat(np.maximum.reduceat(surface, r_starts, axis=0), c_starts, axis=1)
@@ -218,11 +218,17 @@ def load_npz(path: str | Path, method: str) -> tuple[dict, dict[str, np.ndarray]
 
 
 def grid_meta(grid: SearchGrid) -> dict[str, Any]:
-    return {"window": list(grid.window), "cells": grid.cells}
+    return {"window": list(grid.window), "cells": grid.cells if isinstance(grid.cells, int) else list(grid.cells)}
 
 
 def grid_from_meta(meta: dict) -> SearchGrid:
-    return SearchGrid(tuple(meta["window"]), int(meta["cells"]))
+    cells = meta["cells"]
+    return SearchGrid(tuple(meta["window"]), int(cells) if isinstance(cells, int) else tuple(cells))
+
+
+def failed(reason: str, grid: SearchGrid) -> Retrieval:
+    """A failed retrieval with a cell-score array of the grid's shape (rows may differ from cols)."""
+    return Retrieval((), np.full(grid.shape, -np.inf), 0.0, False, reason)
 
 
 def yaw_grid(n: int) -> np.ndarray:

@@ -184,12 +184,11 @@ class CorrelationRetriever:
     def retrieve(self, query: BEVRaster, index: CorrelationIndex) -> Retrieval:
         cfg = self.config
         C.check_channels(index.channels, [s.name for s in self.specs])
-        n = index.grid.cells
         if C.valid_fraction(query) < cfg.min_valid_fraction:
-            return Retrieval.failed("query has (almost) no valid pixels", n)
+            return C.failed("query has (almost) no valid pixels", index.grid)
         vol, yaws = self.score_volume(query, index)
         if not np.any(vol):
-            return Retrieval.failed("query has no structure inside its valid area", n)
+            return C.failed("query has no structure inside its valid area", index.grid)
         pos = index.positions
         surface = vol.max(0)
         best_rot = vol.argmax(0)

@@ -127,10 +127,10 @@ class DescriptorIndex:
 
 
 def _cell_centre_positions(grid: SearchGrid, shape) -> C.Positions:
-    n = grid.cells
+    rows, cols = grid.shape
     cw, ch = grid.cell_size
     x0, _, _, y1 = grid.window
-    return C.Positions(grid, (x0 + cw / 2, y1 - ch / 2), float(cw), (n, n), np.arange(n), np.arange(n))
+    return C.Positions(grid, (x0 + cw / 2, y1 - ch / 2), float(cw), (rows, cols), np.arange(rows), np.arange(cols))
 
 
 @register("retriever", "descriptors")
@@ -180,9 +180,9 @@ class DescriptorRetriever:
         K = len(self.specs)
         if cfg.mode == "cells":
             pos = _cell_centre_positions(grid, None)
-            coef = np.zeros((K, cfg.rings, cfg.harmonics + 1, grid.cells, grid.cells), np.complex64)
-            for a in range(grid.cells):
-                for b in range(grid.cells):
+            coef = np.zeros((K, cfg.rings, cfg.harmonics + 1) + grid.shape, np.complex64)
+            for a in range(grid.rows):
+                for b in range(grid.cols):
                     i, j = full.index_of(pos.world(a, b))
                     patch = canvas.channels[:, i:i + size, j:j + size]
                     coef[..., a, b] = np.einsum("kij,rhij->krh", patch, kern)
@@ -201,16 +201,15 @@ class DescriptorRetriever:
     def retrieve(self, query: BEVRaster, index: DescriptorIndex) -> Retrieval:
         cfg = self.config
         C.check_channels(index.channels, [s.name for s in self.specs])
-        n = index.grid.cells
         if C.valid_fraction(query) < cfg.min_valid_fraction:
-            return Retrieval.failed("query has (almost) no valid pixels", n)
+            return C.failed("query has (almost) no valid pixels", index.grid)
         (q,) = F.query_pyramid(query, self.specs, resolutions=[cfg.resolution], edge_sigma_m=cfg.edge_sigma_m)
         if not (F.channel_variance(q) > 1e-3).any():
-            return Retrieval.failed("query has no structure inside its valid area", n)
+            return C.failed("query has no structure inside its valid area", index.grid)
         qcoef, cover = _query_coefficients(q, cfg.radius_m, cfg.rings, cfg.harmonics)
         use = np.broadcast_to((cover >= cfg.min_ring_coverage)[None, :, None], qcoef.shape)
         if not use.any():
-            return Retrieval.failed("no descriptor ring is observed enough", n)
+            return C.failed("no descriptor ring is observed enough", index.grid)
         wdim = np.broadcast_to(np.array([s.weight for s in self.specs])[:, None, None], qcoef.shape)[use]
         zq = ((np.abs(qcoef) - index.mean) / index.std)[use]
         mag = np.abs(index.coef[use])  # (D, h, w)

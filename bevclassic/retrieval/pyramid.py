@@ -57,7 +57,8 @@ from ..registry import register
 from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
-from ._ncc import (combine, fast_shape, local_normalize, masked_ncc_local, matched_filter,
+from . import places as P
+from ._ncc import (_matched_templates, combine, fast_shape, local_normalize, masked_ncc_local, matched_filter,
                    matched_filter_quarter, rspectrum)
 from .correlation import build_candidates, default_channels
 
@@ -109,7 +110,11 @@ class PyramidIndex:
     fine : LocalCanvas at the fine resolution (refines the coarse peaks)
     final : LocalCanvas at the final resolution (re-ranks the best few places)
     coarse_spec_quarter : tuple of 4 complex64 spectra of ``rot90(coarse, -k)``, k = 0..3
-        (the coarse stage turns the map instead of computing 3/4 of the template spectra)
+        (the coarse stage turns the map instead of computing 3/4 of the template spectra);
+        empty when ``places`` replaces the exhaustive coarse search
+    places : PlaceIndex or None
+        Ring descriptors of the window's places (:mod:`~bevclassic.retrieval.places`): the
+        coarse stage then correlates only around the best places instead of everywhere
     """
 
     grid: SearchGrid
@@ -120,6 +125,7 @@ class PyramidIndex:
     fine: LocalCanvas
     final: LocalCanvas
     coarse_spec_quarter: tuple[np.ndarray, ...] = field(repr=False)
+    places: P.PlaceIndex | None = field(default=None, repr=False)
 
     method = "pyramid"
 
@@ -130,11 +136,13 @@ class PyramidIndex:
 
     @classmethod
     def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine: LocalCanvas,
-              final: LocalCanvas) -> "PyramidIndex":
-        turned = [np.ascontiguousarray(np.rot90(coarse, -k, axes=(1, 2))) for k in range(4)]
-        # zero-padded to an FFT-friendly size (a 500 m window at 4 m/px is 151 px, a prime)
-        quarter = tuple(rspectrum(t, fast_shape(t.shape[1:])) for t in turned)
-        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, final, quarter)
+              final: LocalCanvas, places: P.PlaceIndex | None = None) -> "PyramidIndex":
+        quarter = ()
+        if places is None:
+            turned = [np.ascontiguousarray(np.rot90(coarse, -k, axes=(1, 2))) for k in range(4)]
+            # zero-padded to an FFT-friendly size (a 500 m window at 4 m/px is 151 px, a prime)
+            quarter = tuple(rspectrum(t, fast_shape(t.shape[1:])) for t in turned)
+        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, final, quarter, places)
 
     def coarse_fft_shapes(self) -> list[tuple[int, int]]:
         """FFT size of each of ``coarse_spec_quarter``."""
@@ -183,6 +191,7 @@ class PyramidMapIndex:
     map_bounds : (x_min, y_min, x_max, y_max) of the map raster
     coarse : LocalCanvas of the whitened coarse channels (``extra`` unused, 0)
     fine, final : LocalCanvas of the fine and final channels
+    places : PlaceIndex, ring descriptors of the map's places (city-scale candidates)
     """
 
     channels: tuple[str, ...]
@@ -190,6 +199,7 @@ class PyramidMapIndex:
     coarse: LocalCanvas
     fine: LocalCanvas
     final: LocalCanvas
+    places: P.PlaceIndex
 
     method = "pyramid"
     LEVELS = ("coarse", "fine", "final")
@@ -199,7 +209,7 @@ class PyramidMapIndex:
         for name in self.LEVELS:
             c = getattr(self, name)
             out[name], out[name + "_valid"] = c.channels, c.valid
-        return out
+        return {**out, **self.places.arrays()}
 
     def meta(self) -> dict:
         return {"method": self.method, "channels": list(self.channels), "map_bounds": list(self.map_bounds),
@@ -209,7 +219,8 @@ class PyramidMapIndex:
     def from_arrays(cls, meta: dict, arrays: dict[str, np.ndarray]) -> "PyramidMapIndex":
         levels = {name: LocalCanvas.from_meta(meta[name], arrays[name], arrays[name + "_valid"])
                   for name in cls.LEVELS}
-        return cls(tuple(meta["channels"]), tuple(meta["map_bounds"]), **levels)
+        return cls(tuple(meta["channels"]), tuple(meta["map_bounds"]), **levels,
+                   places=P.PlaceIndex.from_arrays(arrays))
 
     @property
     def nbytes(self) -> int:
@@ -278,8 +289,29 @@ class PyramidRetriever:
         #: resolution); < 0: the per-pixel variance test (> 1e-3 at the fine resolution)
         min_channel_area_m2: float = 1.0
         max_candidates: int = 10
+        #: windows of at least this area (km^2; < 0: never) are searched at the best places
+        #: of a k-d tree of ring descriptors instead of exhaustively (a city map without window)
+        place_search_min_km2: float = 4.0
+        place_rings: int = 5
+        place_stride_m: float = 8.0
+        #: nearest places asked of the tree, and the distinct ones (``place_separation_m``
+        #: apart) kept and correlated over +-``place_search_m`` with every coarse heading
+        place_neighbours: int = 400
+        place_candidates: int = 24
+        place_separation_m: float = 24.0
+        place_search_m: float = 12.0
+        #: query rings observed less than this fraction end the descriptor
+        place_min_coverage: float = 0.5
 
         def __post_init__(self):
+            for name in ("place_rings", "place_neighbours", "place_candidates"):
+                if getattr(self, name) < 1:
+                    raise ValueError(f"{name} must be >= 1")
+            for name in ("place_stride_m", "place_separation_m"):
+                if not getattr(self, name) > 0:
+                    raise ValueError(f"{name} must be positive")
+            if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
+                raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
             for name in ("coarse_resolution", "fine_resolution", "final_resolution", "radius_m", "fine_step_deg",
@@ -328,6 +360,8 @@ class PyramidRetriever:
         disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
         white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
         levels = {"coarse": LocalCanvas(white.astype(np.float32), coarse.valid, coarse.frame, coarse.pad, 0)}
+        places = P.build_places(coarse, self.specs, radius_m=cfg.radius_m, rings=cfg.place_rings,
+                                stride_m=cfg.place_stride_m, map_bounds=bounds)
         for name, res, reach, sigma in (("fine", cfg.fine_resolution, self._fine_reach_m(), cfg.edge_sigma_m),
                                         ("final", cfg.final_resolution, cfg.final_search_m,
                                          cfg.final_edge_sigma_m)):
@@ -336,7 +370,7 @@ class PyramidRetriever:
             c = F.map_canvas(map_raster, bounds, self.specs, resolution=res, pad=size // 2 + extra + 1,
                              edge_sigma_m=sigma)
             levels[name] = LocalCanvas(c.channels, c.valid, c.frame, c.pad, extra)
-        return PyramidMapIndex(tuple(s.name for s in self.specs), tuple(bounds), **levels)
+        return PyramidMapIndex(tuple(s.name for s in self.specs), tuple(bounds), **levels, places=places)
 
     def view(self, map_index: PyramidMapIndex, grid: SearchGrid) -> PyramidIndex:
         """The index of one window, sliced out of :meth:`prepare_map` (no rebuild)."""
@@ -353,7 +387,10 @@ class PyramidRetriever:
                                 int(math.ceil(self._fine_reach_m() / cfg.fine_resolution)) + 1)
         final, _ = _window_slice(map_index.final, grid, F.template_size(cfg.final_resolution, cfg.radius_m) // 2,
                                  int(math.ceil(cfg.final_search_m / cfg.final_resolution)) + 1)
-        return PyramidIndex.build(grid, map_index.channels, coarse.channels, coarse.frame, coarse.pad, fine, final)
+        x0, y0, x1, y1 = grid.window
+        use_places = 0 <= cfg.place_search_min_km2 <= (x1 - x0) * (y1 - y0) / 1e6
+        return PyramidIndex.build(grid, map_index.channels, coarse.channels, coarse.frame, coarse.pad, fine, final,
+                                  places=map_index.places.inside(grid.window) if use_places else None)
 
     def _fine_reach_m(self) -> float:
         cfg = self.config
@@ -370,9 +407,8 @@ class PyramidRetriever:
     def retrieve(self, query: BEVRaster, index: PyramidIndex) -> Retrieval:
         cfg = self.config
         C.check_channels(index.channels, [s.name for s in self.specs])
-        n = index.grid.cells
         if C.valid_fraction(query) < cfg.min_valid_fraction:
-            return Retrieval.failed("query has (almost) no valid pixels", n)
+            return C.failed("query has (almost) no valid pixels", index.grid)
         (qc,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.coarse_edge_sigma_m,
                                 resolutions=[cfg.coarse_resolution / cfg.supersample])
         (qf,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.edge_sigma_m,
@@ -380,12 +416,24 @@ class PyramidRetriever:
         active = F.active_channels(query, self.specs, min_area_m2=cfg.min_channel_area_m2,
                                    edge_sigma_m=cfg.edge_sigma_m, level=qf)
         if not active.any():
-            return Retrieval.failed("query has no structure inside its valid area", n)
+            return C.failed("query has no structure inside its valid area", index.grid)
         weights = np.array([s.weight for s in self.specs])
         support = self._support(query)
 
-        # 1. coarse exhaustive matched filter
+        # 1. coarse exhaustive matched filter (or around the best places of a city)
         pc = index.positions("coarse")
+        sep = math.radians(cfg.heading_separation_deg)
+        if index.places is not None:
+            pairs, surface, coarse_cells = self._place_pairs(qc, index, pc, weights, active, support)
+        else:
+            pairs, surface, coarse_cells = self._exhaustive_pairs(qc, index, pc, weights, active, support)
+        pairs.sort(key=lambda p: -p[0])
+        pairs = pairs[:cfg.max_pairs]
+        return self._refine(query, qf, index, pc, pairs, surface, coarse_cells, weights, active, support, sep)
+
+    def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
+        """Coarse matched filter at every position and heading -> (pairs, surface, cell scores)."""
+        cfg = self.config
         yaws = C.yaw_grid(cfg.coarse_rotations)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = support
@@ -411,9 +459,51 @@ class PyramidRetriever:
         for i, j in C.nms_peaks(surface, cfg.peaks, cfg.nms_radius_m / cfg.coarse_resolution):
             for yaw, s in C.heading_modes(vol[:, i, j], yaws, cfg.headings_per_peak, min_separation=sep):
                 pairs.append((s, i, j, yaw))
-        pairs.sort(key=lambda p: -p[0])
-        pairs = pairs[:cfg.max_pairs]
+        return pairs, surface, coarse_cells
 
+    def _place_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
+        """Coarse matched filter around the places whose ring descriptors are nearest the query's."""
+        cfg = self.config
+        surface = np.full(pc.shape, -np.inf, np.float32)
+        qd, rings = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
+                                       min_coverage=cfg.place_min_coverage)
+        if rings == 0 or len(index.places.xy) == 0:
+            return [], surface, C.cell_pool(surface, pc)
+        chosen: list[np.ndarray] = []
+        for i in index.places.nearest(qd, rings, cfg.place_neighbours):
+            xy = index.places.xy[i]
+            if all(math.hypot(*(xy - c)) >= cfg.place_separation_m for c in chosen):
+                chosen.append(xy)
+                if len(chosen) == cfg.place_candidates:
+                    break
+        yaws = C.yaw_grid(cfg.coarse_rotations)
+        sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+        radii, groups = support
+        vals, wts = F.templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
+        vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.coarse_resolution)
+        q = _matched_templates(vals, wts, weights, active, groups)
+        t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
+        span = 2 * t + 1
+        centres = [pc.index_of(xy) for xy in chosen]
+        centres = [(int(np.clip(i, t, pc.shape[0] - 1 - t)), int(np.clip(j, t, pc.shape[1] - 1 - t)))
+                   for i, j in centres]
+        # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
+        vol = P.local_matched_filter(q, index.coarse, [(i - t, j - t) for i, j in centres], span)
+        sep = math.radians(cfg.heading_separation_deg)
+        pairs = []
+        for (ci, cj), v in zip(centres, vol):
+            best = v.max(0)
+            view = surface[ci - t:ci + t + 1, cj - t:cj + t + 1]
+            np.maximum(view, best, out=view)
+            a, b = divmod(int(np.argmax(best)), span)
+            for yaw, s in C.heading_modes(v[:, a, b], yaws, cfg.headings_per_peak, min_separation=sep):
+                pairs.append((s, ci - t + a, cj - t + b, yaw))
+        return pairs, surface, C.cell_pool(surface, pc)
+
+    def _refine(self, query, qf, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active, support,
+                sep):
+        """Steps 3-4: exact masked NCC around each (peak, heading) pair, then the re-rank."""
+        cfg = self.config
         # 3. fine exact masked NCC around each pair
         pf = index.positions("fine")
         centres = [pf.index_of(pc.world(*self._peak_at(surface, i, j))) for _, i, j, _ in pairs]
