@@ -16,6 +16,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft as sfft
 
+# the one parabolic peak fit, shared with the retrievers
+from ..retrieval._common import parabola as parabolic_offset
+from ..retrieval._common import peak_offset
+
 __all__ = ["MapSpectrum", "masked_ncc", "masked_ncc_local", "masked_ncc_shared_var", "map_variance",
            "parabolic_offset", "subpixel_peak"]
 
@@ -89,22 +93,9 @@ def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> n
     return _finish(num, q_energy, n, var)
 
 
-def parabolic_offset(left: float, mid: float, right: float) -> float:
-    """Vertex of the parabola through (-1, left), (0, mid), (1, right), in [-0.5, 0.5]."""
-    den = left - 2.0 * mid + right
-    if not np.isfinite(den) or den >= -1e-12:
-        return 0.0
-    return float(np.clip(0.5 * (left - right) / den, -0.5, 0.5))
-
-
 def subpixel_peak(surface: np.ndarray, row: int, col: int) -> tuple[float, float]:
     """Sub-pixel (row, col) of a peak by separable parabolic fits (edges stay integer)."""
-    h, w = surface.shape
-    dr = dc = 0.0
-    if 0 < row < h - 1:
-        dr = parabolic_offset(surface[row - 1, col], surface[row, col], surface[row + 1, col])
-    if 0 < col < w - 1:
-        dc = parabolic_offset(surface[row, col - 1], surface[row, col], surface[row, col + 1])
+    dr, dc = peak_offset(surface, row, col)
     return row + dr, col + dc
 
 

@@ -169,9 +169,14 @@ def heading_modes(profile: np.ndarray, yaws: np.ndarray, k: int, *,
 
 
 def parabola(sm: float, s0: float, sp: float) -> float:
-    """Sub-sample offset in [-0.5, 0.5] of the peak of a parabola through three samples."""
-    den = sm - 2 * s0 + sp
-    if not (np.isfinite(sm) and np.isfinite(sp)) or den >= 0:
+    """Sub-sample offset in [-0.5, 0.5] of the peak of the parabola through (-1, sm), (0, s0),
+    (1, sp); 0 when the three samples are not a finite maximum (flat, a minimum or a line).
+
+    The one peak fit of the package: the retrievers and the aligners
+    (``alignment._ncc.parabolic_offset`` is this function) use it.
+    """
+    den = sm - 2.0 * s0 + sp
+    if not np.isfinite(den) or den >= -1e-12:
         return 0.0
     return float(np.clip(0.5 * (sm - sp) / den, -0.5, 0.5))
 

@@ -21,7 +21,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..errors import ConfigError, InputError
-from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
+from ..geometry import CV_FROM_CONTINUOUS, EgoFrame, MapFrame, Pose2D, pixel_transform
 from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
 
 __all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapCanvas",
@@ -357,13 +357,29 @@ def templates(q: QueryPyramid, yaws: Sequence[float], *, resolution: float, size
     s = _factor(resolution, q.frame.resolution, "template resolution")
     ext = size * resolution
     tframe = MapFrame((-ext / 2, -ext / 2, ext / 2, ext / 2), resolution / s)
-    stack = np.concatenate([q.values, q.weight[None]], 0)
+    import cv2
+
+    k = q.values.shape[0]
+    # channels last, in groups of at most 4 (what cv2.warpAffine handles in one call): a
+    # few calls per heading instead of one per channel (the templates are tiny, so the
+    # per-call cost dominates); the same warp as geometry.warp_layers
+    stack = np.ascontiguousarray(np.concatenate([q.values, q.weight[None]], 0).transpose(1, 2, 0))
+    groups = [stack[..., g:g + 4].copy() for g in range(0, k + 1, 4)]
     disc = disc_mask(size, resolution, radius_m)
-    vals = np.empty((len(yaws), q.values.shape[0], size, size), np.float32)
+    vals = np.empty((len(yaws), k, size, size), np.float32)
     wts = np.empty((len(yaws), size, size), np.float32)
+    to_pix, from_ego = tframe.pixel_from_world(), q.frame.pixel_from_ego()
+    h, w = tframe.shape
     for i, yaw in enumerate(yaws):
-        m = pixel_transform(tframe.pixel_from_world(), Pose2D(0.0, 0.0, float(yaw)), q.frame.pixel_from_ego())
-        warped = block_mean(warp_layers(stack, m, tframe.shape, interpolation="linear"), s)
+        m = pixel_transform(to_pix, Pose2D(0.0, 0.0, float(yaw)), from_ego)
+        m = (CV_FROM_CONTINUOUS @ m @ _CONTINUOUS_FROM_CV)[:2]
+        parts = [cv2.warpAffine(g, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                borderValue=0.0) for g in groups]
+        warped = np.concatenate([p.reshape(h, w, -1) for p in parts], -1).transpose(2, 0, 1)
+        warped = block_mean(warped, s)
         vals[i] = warped[:-1] * disc
         wts[i] = warped[-1] * disc
     return vals, wts
+
+
+_CONTINUOUS_FROM_CV = np.linalg.inv(CV_FROM_CONTINUOUS)
