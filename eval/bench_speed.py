@@ -52,7 +52,7 @@ def _worker(dataset: str, ids: list[str], preset: str) -> list[dict]:
         grid = ds.grid(s)
         truth = (s.pose.x, s.pose.y)
         err = float(np.hypot(r.pose.x - truth[0], r.pose.y - truth[1])) if r.ok else float("inf")
-        out.append({"id": sid, **{k: float(r.timings.get(k, 0.0)) for k in STAGES},
+        out.append({"id": sid, **{k: float(r.timings.get(k, 0.0)) for k in STAGES + ("index",)},
                     "top1": r.cell == grid.cell_of(truth), "err": err})
     out.append({"_setup_s": time.process_time() - t0})
     return out
@@ -61,14 +61,20 @@ def _worker(dataset: str, ids: list[str], preset: str) -> list[dict]:
 def _run_tree(tree: str, dataset: str, ids: list[str], preset: str) -> list[dict]:
     env = dict(os.environ, PYTHONPATH=tree, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
                MKL_NUM_THREADS="1")
-    code = ("import json, sys; sys.path.insert(0, %r); from bench_speed import _worker; "
-            "print(json.dumps(_worker(%r, %r, %r)))" % (str(REPO / "eval"), dataset, ids, preset))
-    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    code = ("import json, sys; sys.path.insert(1, %r); from bench_speed import _worker; import bevclassic; "
+            "assert bevclassic.__file__.startswith(%r), bevclassic.__file__; "
+            "print(json.dumps(_worker(%r, %r, %r)))" % (str(REPO / "eval"), str(Path(tree).resolve()), dataset, ids,
+                                                      preset))
+    # cwd = the tree: ``-c`` puts the working directory first on sys.path
+    res = subprocess.run([sys.executable, "-c", code], env=env, cwd=tree, capture_output=True, text=True,
+                         check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def _summary(recs: list[dict]) -> dict:
     rows = [r for r in recs if "id" in r]
+    for r in rows:  # the sum of the stages (and of the one-time map index, where there is one)
+        r["total"] = sum(r[k] for k in STAGES[:-1]) + r.get("index", 0.0)
     s = {k: 1000 * float(np.median([r[k] for r in rows])) for k in STAGES}
     s["mean_total"] = 1000 * float(np.mean([r["total"] for r in rows]))
     s["top1"] = 100 * float(np.mean([r["top1"] for r in rows]))
@@ -86,6 +92,7 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=20, help="samples per subprocess, trees alternating")
     p.add_argument("--out", default="-")
     p.add_argument("--profile", help="write a cProfile top-functions summary of this tree here")
+    p.add_argument("--records", help="re-tabulate the records (.json) of an earlier run instead of running")
     a = p.parse_args(argv)
 
     from bevclassic.dataset import Dataset
@@ -109,7 +116,10 @@ def main(argv=None) -> int:
         return 0
     trees = {"after": str(REPO)} if not a.base else {"before": a.base, "after": str(REPO)}
     recs = {k: [] for k in trees}
-    for i in range(0, len(jobs), a.chunk):
+    if a.records:  # re-tabulate a finished run
+        recs = json.loads(Path(a.records).read_text())
+        jobs = [r for r in recs["after"] if "id" in r]
+    for i in range(0, 0 if a.records else len(jobs), a.chunk):
         part = jobs[i:i + a.chunk]
         for name, tree in trees.items():
             for d in dict.fromkeys(dd for dd, _ in part):
@@ -117,8 +127,8 @@ def main(argv=None) -> int:
     summ = {k: _summary(v) for k, v in recs.items()}
     cmd = "python eval/bench_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [f"Command: `{cmd}`", "",
-             f"{len(jobs)} samples, preset `{a.preset}`, one core; CPU ms per query (median over samples; "
-             "`total` also as mean).", "",
+             f"{len(jobs)} samples, preset `{a.preset}`, one core; CPU ms per query (median over samples); "
+             "`total` is the sum of the stages and of the one-time map index (this tree), median and mean.", "",
              "| tree | segment | prepare | retrieve | align | total (median) | total (mean) | top-1x1 % | R@1m % | R@2m % |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for k, s in summ.items():

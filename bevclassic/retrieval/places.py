@@ -2,8 +2,9 @@
 
 Searching a city map exhaustively costs the coarse stage one FFT correlation per heading
 over the whole map, linear in its area. Instead every *place* of the map (a lattice of
-``stride_m``) is described by the mean of each area channel over ``rings`` concentric
-rings of the query disc (Scan Context's ring key: invariant to the unknown heading),
+``stride_m``) is described, per area channel and each of ``rings`` concentric rings of
+the query disc, by the magnitudes of the ring's first circular harmonics (the ring mean is
+Scan Context's ring key; all are invariant to the unknown heading),
 and the places are held in a :class:`scipy.spatial.cKDTree`. A query's ring means are
 taken over its *observed* pixels only, so occlusion does not bias them; rings the query
 observed too little of are left out by searching the tree of the ring prefix it did
@@ -33,9 +34,9 @@ class PlaceIndex:
     Attributes
     ----------
     xy : (N, 2) float32 world position of each place
-    desc : (N, C, R) float32 ring means, z-scored per dimension and scaled by the
-        square root of the channel weight
-    mean, std : (C, R) float32 statistics used to z-score
+    desc : (N, C, R, H+1) float32 magnitudes of each ring's circular harmonics 0..H,
+        z-scored per dimension and scaled by the square root of the channel weight
+    mean, std : (C, R, H+1) float32 statistics used to z-score
     channels : (C,) int, the retriever channels described
     """
 
@@ -54,7 +55,7 @@ class PlaceIndex:
         return PlaceIndex(self.xy[m], self.desc[m], self.mean, self.std, self.channels)
 
     def nearest(self, q: np.ndarray, rings: int, k: int) -> np.ndarray:
-        """Indices of the ``k`` places nearest to descriptor ``q`` (C, R) over its first ``rings`` rings."""
+        """Indices of the ``k`` places nearest to descriptor ``q`` (C, R, H+1) over its first ``rings`` rings."""
         from scipy.spatial import cKDTree
 
         if rings not in self._trees:
@@ -77,46 +78,49 @@ def place_channels(specs) -> np.ndarray:
     return np.array([i for i, s in enumerate(specs) if not all(c in MARKING_CLASSES for c in s.classes)])
 
 
-def _ring_kernels(resolution: float, radius_m: float, rings: int) -> np.ndarray:
-    size = F.template_size(resolution, radius_m)
-    c = (np.arange(size) + 0.5 - size / 2) * resolution
-    rho = np.hypot(c[None, :], c[:, None])
-    edges = np.linspace(0.0, radius_m, rings + 1)
-    return np.stack([((rho >= edges[r]) & (rho < edges[r + 1])).astype(np.float32) for r in range(rings)])
-
-
-def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, stride_m: float,
+def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, harmonics: int, stride_m: float,
                  map_bounds) -> PlaceIndex:
-    """Ring means of ``canvas`` (raw channels with their validity) at every ``stride_m`` place of the map."""
-    from scipy.signal import fftconvolve
+    """Ring descriptors of ``canvas`` (raw channels with their validity) at every ``stride_m``
+    place of the map: per channel and ring, the magnitudes of the circular harmonics
+    ``0..harmonics`` (:func:`~bevclassic.retrieval.descriptors.ring_kernels`; ``|a_0|`` is the
+    ring mean), each ring normalised by its known share of the map."""
+    import scipy.fft as sfft
+
+    from .descriptors import ring_kernels
 
     res = canvas.frame.resolution
     chans = place_channels(specs)
-    kern = _ring_kernels(res, radius_m, rings)
+    size = F.template_size(res, radius_m)
+    kern = ring_kernels(size, res, radius_m, rings, harmonics)  # (R, H+1, S, S), unit mass per ring
     step = max(1, int(round(stride_m / res)))
     bx0, _, _, by1 = canvas.frame.bounds
     x0, y0, x1, y1 = map_bounds
-    # canvas pixels whose corner (the position of a template centred there) is a place
+    # canvas pixel corners that are places; the kernel centred on corner (i, j) covers pixels
+    # i - S/2 .. i + S/2 - 1, i.e. entry (i + S/2 - 1, j + S/2 - 1) of a full convolution
     j0 = int(math.ceil((x0 - bx0) / res - 1e-6))
     i0 = int(math.ceil((by1 - y1) / res - 1e-6))
     jj = np.arange(j0, int(math.floor((x1 - bx0) / res + 1e-6)) + 1, step)
     ii = np.arange(i0, int(math.floor((by1 - y0) / res + 1e-6)) + 1, step)
-    # a kernel of even size S centred on pixel corner (i, j) covers pixels i - S/2 .. i + S/2 - 1
-    half = kern.shape[-1] // 2
-    valid = canvas.valid.astype(np.float32)
-    known = np.stack([fftconvolve(valid, k[::-1, ::-1], mode="full") for k in kern])  # (R, H+S-1, W+S-1)
+    half = size // 2
     sel = np.ix_(ii + half - 1, jj + half - 1)
-    kn = np.stack([k[sel] for k in known])  # (R, ni, nj)
-    desc = np.empty((len(chans), rings, len(ii), len(jj)), np.float32)
+    H, W = canvas.valid.shape
+    shape = (sfft.next_fast_len(H + size - 1), sfft.next_fast_len(W + size - 1))
+    kspec = sfft.fft2(kern[..., ::-1, ::-1], s=shape, workers=1)  # convolution with the flipped kernel
+    valid = canvas.valid.astype(np.float32)
+    vspec = sfft.fft2(valid, s=shape, workers=1)
+    known = np.stack([np.real(sfft.ifft2(vspec * kspec[r, 0], workers=1))[sel] for r in range(rings)])
+    known = np.maximum(known, 1e-3)  # (R, ni, nj)
+    desc = np.empty((len(ii), len(jj), len(chans), rings, harmonics + 1), np.float32)
     for a, ci in enumerate(chans):
-        cv = canvas.channels[ci] * valid
-        for r, k in enumerate(kern):
-            desc[a, r] = fftconvolve(cv, k[::-1, ::-1], mode="full")[sel] / np.maximum(kn[r], 1e-6)
-    desc = desc.reshape(len(chans), rings, -1).transpose(2, 0, 1)  # (N, C, R)
+        cspec = sfft.fft2(canvas.channels[ci] * valid, s=shape, workers=1)
+        for r in range(rings):
+            for k in range(harmonics + 1):
+                desc[:, :, a, r, k] = np.abs(sfft.ifft2(cspec * kspec[r, k], workers=1)[sel]) / known[r]
+    desc = desc.reshape(len(ii) * len(jj), len(chans), rings, harmonics + 1)
     xy = np.stack(np.meshgrid(bx0 + jj * res, by1 - ii * res, indexing="xy"), -1).reshape(-1, 2)
     mean = desc.mean(0)
     std = np.maximum(desc.std(0), 1e-3)
-    w = np.sqrt(np.array([specs[c].weight for c in chans], np.float32))[:, None]
+    w = np.sqrt(np.array([specs[c].weight for c in chans], np.float32))[:, None, None]
     z = ((desc - mean) / std * w).astype(np.float32)
     return PlaceIndex(xy.astype(np.float32), z, mean.astype(np.float32), std.astype(np.float32),
                       chans.astype(np.int64))
@@ -124,22 +128,16 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, str
 
 def query_descriptor(q: F.QueryPyramid, places: PlaceIndex, specs, *, radius_m: float,
                      min_coverage: float) -> tuple[np.ndarray, int]:
-    """A query's ring descriptor (C, R), z-scored like the places, and how many rings (from the
-    centre) it observed at least ``min_coverage`` of."""
-    rings = places.mean.shape[1]
-    ego = q.frame.pixel_centers_ego()
-    rho = np.hypot(ego[..., 0], ego[..., 1])
-    edges = np.linspace(0.0, radius_m, rings + 1)
-    d = np.zeros((len(places.channels), rings), np.float32)
-    n_ok = 0
-    for r in range(rings):
-        ring = (rho >= edges[r]) & (rho < edges[r + 1])
-        wsum = float(q.weight[ring].sum())
-        if wsum / max(int(ring.sum()), 1) < min_coverage:
-            break
-        n_ok += 1
-        d[:, r] = q.values[places.channels][:, ring].sum(1) / wsum
-    w = np.sqrt(np.array([specs[c].weight for c in places.channels], np.float32))[:, None]
+    """A query's ring descriptor (C, R, H+1), z-scored like the places, over its observed
+    pixels only, and how many rings (from the centre) it observed at least ``min_coverage`` of."""
+    from .descriptors import _query_coefficients
+
+    _, rings, nh = places.mean.shape
+    coef, cover = _query_coefficients(q, radius_m, rings, nh - 1)
+    ok = cover >= min_coverage
+    n_ok = int(np.argmin(ok)) if not ok.all() else rings
+    d = np.abs(coef[places.channels]).astype(np.float32)
+    w = np.sqrt(np.array([specs[c].weight for c in places.channels], np.float32))[:, None, None]
     return ((d - places.mean) / places.std * w).astype(np.float32), n_ok
 
 

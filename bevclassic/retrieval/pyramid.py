@@ -293,17 +293,20 @@ class PyramidRetriever:
         #: of a k-d tree of ring descriptors instead of exhaustively (a city map without window)
         place_search_min_km2: float = 4.0
         place_rings: int = 5
+        place_harmonics: int = 2
         place_stride_m: float = 8.0
         #: nearest places asked of the tree, and the distinct ones (``place_separation_m``
         #: apart) kept and correlated over +-``place_search_m`` with every coarse heading
-        place_neighbours: int = 400
-        place_candidates: int = 24
+        place_neighbours: int = 2000
+        place_candidates: int = 64
         place_separation_m: float = 24.0
         place_search_m: float = 12.0
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
 
         def __post_init__(self):
+            if self.place_harmonics < 0:
+                raise ValueError("place_harmonics must be >= 0")
             for name in ("place_rings", "place_neighbours", "place_candidates"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")
@@ -361,7 +364,7 @@ class PyramidRetriever:
         white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
         levels = {"coarse": LocalCanvas(white.astype(np.float32), coarse.valid, coarse.frame, coarse.pad, 0)}
         places = P.build_places(coarse, self.specs, radius_m=cfg.radius_m, rings=cfg.place_rings,
-                                stride_m=cfg.place_stride_m, map_bounds=bounds)
+                                harmonics=cfg.place_harmonics, stride_m=cfg.place_stride_m, map_bounds=bounds)
         for name, res, reach, sigma in (("fine", cfg.fine_resolution, self._fine_reach_m(), cfg.edge_sigma_m),
                                         ("final", cfg.final_resolution, cfg.final_search_m,
                                          cfg.final_edge_sigma_m)):
@@ -682,7 +685,9 @@ class PyramidRetriever:
                     slope = max(slope, 0.0)
                 else:
                     slope, icpt = 0.0, float(fine_s.min())
-                mapped = np.where(np.isfinite(cells), slope * cells + icpt, -np.inf)
+                mapped = np.full(cells.shape, -np.inf)
+                finite_cells = np.isfinite(cells)
+                mapped[finite_cells] = slope * cells[finite_cells] + icpt
             else:
                 mapped = unrefined
             mapped = np.minimum(mapped, fine_s.min() - 1e-6)
