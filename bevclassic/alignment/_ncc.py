@@ -78,10 +78,10 @@ def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> n
     c = qz.shape[1]
     live = _live_classes(qz)
     nl = len(live)
-    padded = np.zeros((k, nl + 1) + spec.fft_shape, np.float32)
-    padded[:, :nl, :th, :tw] = qz[:, live]
-    padded[:, nl, :th, :tw] = masks
-    f = sfft.rfft2(padded, workers=1)
+    small = np.empty((k, nl + 1, th, tw), np.float32)
+    small[:, :nl] = qz[:, live]
+    small[:, nl] = masks
+    f = _padded_rfft2(small, spec.fft_shape)
     fq, fm = f[:, :nl], f[:, nl]
     spectra = np.empty((k, c + 2) + f.shape[2:], f.dtype)
     spectra[:, 0] = (np.conj(fq) * spec.f_layers[live][None]).sum(axis=1)
@@ -118,12 +118,18 @@ def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray):
     th, tw = spec.template_shape
     qz, q_energy, n = _centred(templates, masks)
     live = _live_classes(qz)
-    padded = np.zeros((k, len(live)) + spec.fft_shape, np.float32)
-    padded[:, :, :th, :tw] = qz[:, live]
-    fq = sfft.rfft2(padded, workers=1)
+    fq = _padded_rfft2(qz[:, live], spec.fft_shape)
     num = sfft.irfft2((np.conj(fq) * spec.f_layers[live][None]).sum(axis=1), s=spec.fft_shape,
                       workers=1)[:, :oh, :ow]
     return num, q_energy, n
+
+
+def _padded_rfft2(small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``rfft2`` of templates zero-padded to ``shape``, one axis at a time: the rows that are all
+    zero padding are never transformed along the second axis (templates are smaller than
+    the canvas)."""
+    a = sfft.rfft(np.asarray(small, np.float32), n=shape[1], axis=-1, workers=1)
+    return sfft.fft(a, n=shape[0], axis=-2, workers=1)
 
 
 def _live_classes(qz: np.ndarray) -> np.ndarray:
