@@ -16,6 +16,10 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft as sfft
 
+# the one parabolic peak fit, shared with the retrievers
+from ..retrieval._common import parabola as parabolic_offset
+from ..retrieval._common import peak_offset
+
 __all__ = ["MapSpectrum", "masked_ncc", "masked_ncc_local", "masked_ncc_shared_var", "map_variance",
            "parabolic_offset", "subpixel_peak"]
 
@@ -74,10 +78,10 @@ def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> n
     c = qz.shape[1]
     live = _live_classes(qz)
     nl = len(live)
-    padded = np.zeros((k, nl + 1) + spec.fft_shape, np.float32)
-    padded[:, :nl, :th, :tw] = qz[:, live]
-    padded[:, nl, :th, :tw] = masks
-    f = sfft.rfft2(padded, workers=1)
+    small = np.empty((k, nl + 1, th, tw), np.float32)
+    small[:, :nl] = qz[:, live]
+    small[:, nl] = masks
+    f = _padded_rfft2(small, spec.fft_shape)
     fq, fm = f[:, :nl], f[:, nl]
     spectra = np.empty((k, c + 2) + f.shape[2:], f.dtype)
     spectra[:, 0] = (np.conj(fq) * spec.f_layers[live][None]).sum(axis=1)
@@ -89,22 +93,9 @@ def masked_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> n
     return _finish(num, q_energy, n, var)
 
 
-def parabolic_offset(left: float, mid: float, right: float) -> float:
-    """Vertex of the parabola through (-1, left), (0, mid), (1, right), in [-0.5, 0.5]."""
-    den = left - 2.0 * mid + right
-    if not np.isfinite(den) or den >= -1e-12:
-        return 0.0
-    return float(np.clip(0.5 * (left - right) / den, -0.5, 0.5))
-
-
 def subpixel_peak(surface: np.ndarray, row: int, col: int) -> tuple[float, float]:
     """Sub-pixel (row, col) of a peak by separable parabolic fits (edges stay integer)."""
-    h, w = surface.shape
-    dr = dc = 0.0
-    if 0 < row < h - 1:
-        dr = parabolic_offset(surface[row - 1, col], surface[row, col], surface[row + 1, col])
-    if 0 < col < w - 1:
-        dc = parabolic_offset(surface[row, col - 1], surface[row, col], surface[row, col + 1])
+    dr, dc = peak_offset(surface, row, col)
     return row + dr, col + dc
 
 
@@ -127,12 +118,18 @@ def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray):
     th, tw = spec.template_shape
     qz, q_energy, n = _centred(templates, masks)
     live = _live_classes(qz)
-    padded = np.zeros((k, len(live)) + spec.fft_shape, np.float32)
-    padded[:, :, :th, :tw] = qz[:, live]
-    fq = sfft.rfft2(padded, workers=1)
+    fq = _padded_rfft2(qz[:, live], spec.fft_shape)
     num = sfft.irfft2((np.conj(fq) * spec.f_layers[live][None]).sum(axis=1), s=spec.fft_shape,
                       workers=1)[:, :oh, :ow]
     return num, q_energy, n
+
+
+def _padded_rfft2(small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``rfft2`` of templates zero-padded to ``shape``, one axis at a time: the rows that are all
+    zero padding are never transformed along the second axis (templates are smaller than
+    the canvas)."""
+    a = sfft.rfft(np.asarray(small, np.float32), n=shape[1], axis=-1, workers=1)
+    return sfft.fft(a, n=shape[0], axis=-2, workers=1)
 
 
 def _live_classes(qz: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..geometry import MapFrame, wrap_angle
 from ..grid import SearchGrid
 from ..raster import BEVRaster
+from ..stages import Retrieval
 
 __all__ = ["Positions", "cell_pool", "top_cells", "margin_of", "nms_peaks", "heading_modes", "parabola",
            "peak_offset", "save_npz", "load_npz", "valid_fraction"]
@@ -88,9 +89,8 @@ def cell_of_point(grid: SearchGrid, xy) -> tuple[int, int]:
 
 
 def cell_pool(surface: np.ndarray, pos: Positions) -> np.ndarray:
-    """Max of a (h, w) surface within each grid cell -> (n, n); -inf for cells without positions."""
-    n = pos.grid.cells
-    out = np.full((n, n), -np.inf)
+    """Max of a (h, w) surface within each grid cell -> (rows, cols); -inf for cells without positions."""
+    out = np.full(pos.grid.shape, -np.inf)
     r_starts = np.flatnonzero(np.r_[True, np.diff(pos.cell_rows) != 0])
     c_starts = np.flatnonzero(np.r_[True, np.diff(pos.cell_cols) != 0])
     pooled = np.maximum.reduceat(np.maximum.reduceat(surface, r_starts, axis=0), c_starts, axis=1)
@@ -169,9 +169,14 @@ def heading_modes(profile: np.ndarray, yaws: np.ndarray, k: int, *,
 
 
 def parabola(sm: float, s0: float, sp: float) -> float:
-    """Sub-sample offset in [-0.5, 0.5] of the peak of a parabola through three samples."""
-    den = sm - 2 * s0 + sp
-    if not (np.isfinite(sm) and np.isfinite(sp)) or den >= 0:
+    """Sub-sample offset in [-0.5, 0.5] of the peak of the parabola through (-1, sm), (0, s0),
+    (1, sp); 0 when the three samples are not a finite maximum (flat, a minimum or a line).
+
+    The one peak fit of the package: the retrievers and the aligners
+    (``alignment._ncc.parabolic_offset`` is this function) use it.
+    """
+    den = sm - 2.0 * s0 + sp
+    if not np.isfinite(den) or den >= -1e-12:
         return 0.0
     return float(np.clip(0.5 * (sm - sp) / den, -0.5, 0.5))
 
@@ -218,11 +223,17 @@ def load_npz(path: str | Path, method: str) -> tuple[dict, dict[str, np.ndarray]
 
 
 def grid_meta(grid: SearchGrid) -> dict[str, Any]:
-    return {"window": list(grid.window), "cells": grid.cells}
+    return {"window": list(grid.window), "cells": grid.cells if isinstance(grid.cells, int) else list(grid.cells)}
 
 
 def grid_from_meta(meta: dict) -> SearchGrid:
-    return SearchGrid(tuple(meta["window"]), int(meta["cells"]))
+    cells = meta["cells"]
+    return SearchGrid(tuple(meta["window"]), int(cells) if isinstance(cells, int) else tuple(cells))
+
+
+def failed(reason: str, grid: SearchGrid) -> Retrieval:
+    """A failed retrieval with a cell-score array of the grid's shape (rows may differ from cols)."""
+    return Retrieval((), np.full(grid.shape, -np.inf), 0.0, False, reason)
 
 
 def yaw_grid(n: int) -> np.ndarray:
