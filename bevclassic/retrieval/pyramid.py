@@ -290,8 +290,10 @@ class PyramidRetriever:
         min_channel_area_m2: float = 1.0
         max_candidates: int = 10
         #: windows of at least this area (km^2; < 0: never) are searched at the best places
-        #: of a k-d tree of ring descriptors instead of exhaustively (a city map without window)
-        place_search_min_km2: float = 4.0
+        #: of a k-d tree of ring descriptors instead of exhaustively (a city map without window);
+        #: below ~10 km^2 the exhaustive search is as fast as needed and more accurate
+        #: (eval/results/city_scale.md)
+        place_search_min_km2: float = 10.0
         place_rings: int = 5
         place_harmonics: int = 2
         place_stride_m: float = 8.0
