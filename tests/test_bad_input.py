@@ -430,3 +430,14 @@ def test_raster_guard_covers_segmenters_towns_and_search_canvases():
     window = MapRaster(np.zeros((6, 20, 20), bool), CLASSES, MapFrame((0.0, 0.0, 10.0, 10.0), 0.5))
     with pytest.raises(RasterTooLargeError, match="search canvas"):
         map_canvas(window, CLASSES, (0.0, 0.0, 100000.0, 100000.0), 0.5)
+
+
+@pytest.mark.parametrize("argv,fragment", [
+    (["--window", "300"], "must exceed twice the paper's prior error"),   # a ValueError traceback before
+    (["--window", "900", "--town-size", "600"], "larger than --town-size"),
+])
+def test_synth_window_checks_are_one_line_errors(tmp_path, capsys, argv, fragment):
+    assert main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "-q", *argv]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err
+    assert not (tmp_path / "d" / "samples.jsonl").exists()

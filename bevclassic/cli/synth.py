@@ -113,6 +113,12 @@ def run(args) -> int:
         print(f"bevclassic synth: error: --window {args.window:g} m is larger than --town-size "
               f"{args.town_size:g} m", file=sys.stderr)
         return 2
+    from ..synth.search_window import PAPER_MAX_OFFSET_M
+
+    if args.window <= 2 * PAPER_MAX_OFFSET_M:  # the truth may lie +-200 m from the window centre
+        print(f"bevclassic synth: error: --window {args.window:g} m must exceed twice the paper's prior "
+              f"error of +-{PAPER_MAX_OFFSET_M:g} m (the truth would fall outside the window)", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     try:
         town = make_town(args.seed, size_m=args.town_size, style=args.style)
