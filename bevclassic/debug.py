@@ -6,7 +6,9 @@ Writes into a folder::
     query.png            the (fused) BEV query, forward up (unknown = dark blue)
     window.png           the map window: grid, every cell's coarse score, the top
                          candidates (numbered), the final pose (red arrow + query
-                         footprint) and the ground truth (green arrow) when known
+                         footprint, with its p_2m), the hypotheses (orange arrows +
+                         footprints, each with its p_2m) and the ground truth (green
+                         arrow) when known
     overlay.png          the query projected onto the map at the final pose, around it
     debug_<stage>_<key>.png   every 2D array the retriever / aligner put in its
                          ``debug`` (score or correlation surfaces), as heat maps;
@@ -35,6 +37,7 @@ __all__ = ["write_bundle", "jsonable"]
 GREEN = (40, 220, 60)
 RED = (240, 40, 40)
 CYAN = (40, 200, 240)
+ORANGE = (255, 160, 20)
 WHITE = (255, 255, 255)
 
 
@@ -151,11 +154,25 @@ def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | No
     if truth is not None and grid.contains(truth.xy):
         box(grid.cell_of(truth.xy), GREEN, 5, 1)
         _arrow(img, frame, truth, GREEN, 20.0, scale)
+    if result.query is not None:
+        for h in result.hypotheses:
+            _footprint(img, frame, h.pose, result.query.frame, ORANGE, scale)
+            _arrow(img, frame, h.pose, ORANGE, 20.0, scale)
+            _text_at(img, frame, h.pose, f"p={h.p_2m:.2f}", ORANGE, scale)
     shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
     if shown is not None and result.query is not None:
         _footprint(img, frame, shown, result.query.frame, RED, scale)
         _arrow(img, frame, shown, RED, 20.0, scale)
+        _text_at(img, frame, shown, f"p={result.p_2m:.2f}", RED, scale)
     return img
+
+
+def _text_at(img, frame, pose: Pose2D, text: str, color, scale: float) -> None:
+    import cv2
+
+    u, v = frame.to_pixel(pose.xy) * scale
+    cv2.putText(img, text, (int(round(u)) + 6, int(round(v)) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1,
+                cv2.LINE_AA)
 
 
 def _overlay(window, result: LocalizationResult, truth: Pose2D | None, half_m: float = 75.0) -> np.ndarray | None:
@@ -273,7 +290,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
         panels.append(_label(q, f"query ({result.frames_used} frame(s)), forward up"))
     wimg = _window_picture(window, grid, result, truth)
     files["window"] = save_rgb(out / "window.png", wimg).name
-    panels.append(_label(wimg, "window: cell scores, #1 red, truth green"))
+    panels.append(_label(wimg, "window: cell scores, #1 red, hypotheses orange, truth green"))
     ov = _overlay(window, result, truth)
     if ov is not None:
         files["overlay"] = save_rgb(out / "overlay.png", ov).name
@@ -317,7 +334,12 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
         "window": list(grid.window), "grid_cells": grid.cells,
         "truth": truth.to_dict() if truth else None, "true_cell": list(true_cell) if true_cell else None,
         "ok": result.ok, "reason": result.reason, "pose": result.pose.to_dict() if result.pose else None,
-        "confidence": result.confidence, "cell": list(result.cell) if result.cell else None,
+        "confidence": result.confidence, "p_2m": result.p_2m,
+        "accept": bool(result.pose is not None and result.p_2m >= localizer.config.accept_p_2m),
+        "accept_p_2m": localizer.config.accept_p_2m,
+        "hypotheses": [dict(h.to_dict(), error_m=h.pose.distance(truth) if truth is not None else None)
+                       for h in result.hypotheses],
+        "cell": list(result.cell) if result.cell else None,
         "top1x1": bool(true_cell is not None and result.cell == true_cell),
         "error": err, "frames_used": result.frames_used, "timings_s": result.timings,
         "retrieval": {"ok": result.retrieval.ok, "reason": result.retrieval.reason,
@@ -345,7 +367,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     comp = _tile(panels)
     title = np.zeros((28, comp.shape[1], 3), np.uint8)
     cv2.putText(title, f"{sample_id}: {verdict}; top-1 cell {result.cell} "
-                       f"(truth {true_cell}); confidence {result.confidence:.2f}",
+                       f"(truth {true_cell}); p_2m {result.p_2m:.2f}, {len(result.hypotheses)} hypotheses",
                 (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, WHITE, 1, cv2.LINE_AA)
     files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
     bundle["files"] = files

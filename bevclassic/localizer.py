@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Mapping, Sequence
 
-from . import registry
+from . import integrity, registry
 from .config import from_mapping, to_mapping
 from .dataset import Hypothesis
 from .errors import ConfigError
@@ -87,6 +87,11 @@ class LocalizerConfig:
         candidate is skipped (its 3x3 block was searched already); 0 aligns every one.
     min_confidence : float
         Decline (``ok: false``) when the winning alignment's confidence is below this.
+    accept_p_2m : float in [0, 1]
+        ``bevclassic localize`` prints ACCEPT when the pose's ``p_2m`` reaches this.
+    calibration : str
+        The p_2m table (:mod:`bevclassic.integrity`): ``auto`` (the committed table of
+        the segmenter's family), ``none`` (p_2m 0, no hypotheses) or a JSON table's path.
     """
 
     segmenter: StageConfig = field(default_factory=_segmenter)
@@ -100,6 +105,8 @@ class LocalizerConfig:
     select_min_gain: float = 0.0
     distinct_radius: int = 1
     min_confidence: float = 0.0
+    accept_p_2m: float = 0.9
+    calibration: str = "auto"
 
     def __post_init__(self):
         if self.frames < 1:
@@ -114,6 +121,8 @@ class LocalizerConfig:
             raise ValueError(f"distinct_radius must be >= 0, got {self.distinct_radius}")
         if not 0.0 <= self.min_confidence <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        if not 0.0 <= self.accept_p_2m <= 1.0:
+            raise ValueError(f"accept_p_2m must be in [0, 1], got {self.accept_p_2m}")
 
     @classmethod
     def from_mapping(cls, data: Mapping | None) -> "LocalizerConfig":
@@ -234,6 +243,7 @@ class Localizer:
         self.segmenter = _create("segmenter", c.segmenter)
         self.retriever = _create("retriever", c.retriever)
         self.aligner = _create("aligner", c.aligner)
+        integrity.load_model(c)  # a missing or malformed p_2m table fails here, before any work
         self._cache = WindowCache()
 
     # -- stages ---------------------------------------------------------------------------
@@ -287,9 +297,14 @@ class Localizer:
         cell = retrieval.best.cell if retrieval.best is not None else None
 
         def finish(ok, pose, reason, conf, aligned, chosen):
+            result = LocalizationResult(ok, pose, reason, float(conf), cell, retrieval, tuple(aligned),
+                                        chosen, t, fused, frames_used)
+            # p_2m and hypotheses from the evidence (never the truth); see bevclassic.integrity
+            ti = time.perf_counter()
+            result = integrity.assess(result, window, self.config)
+            t["integrity"] = time.perf_counter() - ti
             t["total"] = time.perf_counter() - t0
-            return LocalizationResult(ok, pose, reason, float(conf), cell, retrieval, tuple(aligned),
-                                      chosen, t, fused, frames_used)
+            return result
 
         if not retrieval.ok or not retrieval.candidates:
             return finish(False, None, f"retrieval: {retrieval.reason or 'no candidates'}", 0.0, [], None)

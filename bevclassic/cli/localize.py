@@ -36,10 +36,18 @@ def run(args) -> int:
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
     print(f"{args.sample_id}: {verdict}")
+    decision = "ACCEPT" if b["accept"] else "REJECT"
+    print(f"  {decision}    p_2m {b['p_2m']:.3f} (threshold accept_p_2m {b['accept_p_2m']:.2f})")
     if b["pose"]:
         p = b["pose"]
         print(f"  pose      x={p['x']:.2f} y={p['y']:.2f} yaw={p['yaw']:.4f} rad "
               f"(confidence {b['confidence']:.2f})")
+    if b["hypotheses"]:
+        h = b["hypotheses"][0]
+        print(f"  best hypothesis x={h['pose']['x']:.2f} y={h['pose']['y']:.2f} yaw={h['pose']['yaw']:.4f} rad "
+              f"p_2m {h['p_2m']:.3f} ({len(b['hypotheses'])} in all)")
+    else:
+        print("  best hypothesis none")
     if b["truth"]:
         t = b["truth"]
         print(f"  truth     x={t['x']:.2f} y={t['y']:.2f} yaw={t['yaw']:.4f} rad")

@@ -1,0 +1,492 @@
+"""How far to trust a pose: evidence features, a calibrated ``p_2m`` and the runners-up.
+
+``p_2m`` is the probability that a pose lies within 2 m of the truth (the format's
+Predictions section). It is computed from what the localizer saw, never from the
+truth:
+
+* the query: observed fraction, share of structure (anything but drivable area:
+  markings, walkways ...) among the observed pixels, classes seen, frames fused;
+* the coarse stage: retrieval margin, separation of the best cell score from the
+  rest, rank of the chosen candidate, distance between coarse and fine pose;
+* the fine stage: level-0 peak ratio (best vs the best placement elsewhere in the
+  3x3 block), the final score against the other refined hypotheses (other states,
+  the other aligned cells, ``debug["alternatives"]`` when the aligner provides it);
+* a local score surface of its own (:func:`local_surface`): the query correlated at
+  1 m/px within ``LOCAL_RADIUS_M`` of the answer, at the answer's heading and turned
+  by 180 deg. A query that sees one straight road slides along it: the surface is
+  flat along the heading (``slide_gap`` ~ 0, long ``along_m``) and the best placement
+  a few metres further along is a runner-up.
+
+A :class:`P2MModel` (standardised features -> L2-regularised logistic regression,
+optionally followed by isotonic recalibration) maps the features to ``p_2m``. Its
+fitted table is JSON under ``bevclassic/calibration/`` (``<family>.json``, written by
+``eval/fit_p2m.py``, which records the command, commit and seeds), loaded lazily:
+family ``fast`` for query rasters, ``lidar`` for the lidar and fusion segmenters.
+``LocalizerConfig.calibration`` picks ``auto`` (by family), ``none`` (p_2m stays 0,
+no hypotheses) or the path of a table. Aligners other than ``correlation`` lack the
+fine-stage features; they get the family's table with those features at their
+neutral value (:data:`MISSING`), which the table was not fitted on: treat their
+p_2m as uncalibrated.
+
+Runners-up become :class:`~bevclassic.dataset.Hypothesis` entries, each scored by
+the same model on its own evidence (the answer is then its rival); the poses are
+mutually exclusive, so when the answer's and the hypotheses' p_2m sum above 1 they
+are all scaled down to sum to 1 (:func:`_coherent`).
+"""
+from __future__ import annotations
+
+import functools
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from .errors import ConfigError
+from .geometry import Pose2D, wrap_angle
+
+__all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
+           "family_of", "load_model", "fit_model", "best_pose", "CALIBRATION_DIR"]
+
+CALIBRATION_DIR = Path(__file__).resolve().parent / "calibration"
+
+#: evidence features, in the order of the model's coefficients
+FEATURES: tuple[str, ...] = (
+    "valid_frac", "structure", "classes_seen", "frames",
+    "coarse_margin", "cell_separation", "rank", "coarse_shift_m",
+    "level0_margin", "final_score", "rival_gap",
+    "local_peak", "slide_gap", "flip_gap", "along_m", "across_m",
+)
+#: the value a feature takes when its evidence does not exist (no rival found, another aligner)
+MISSING: dict[str, float] = {"level0_margin": 0.0, "final_score": 0.0, "rival_gap": 0.2,
+                             "coarse_shift_m": 0.0, "cell_separation": 0.0}
+#: sign each coefficient is held to (more margin never lowers p_2m, a longer ridge never raises it)
+MONOTONE: dict[str, int] = {"slide_gap": 1, "flip_gap": 1, "rival_gap": 1, "level0_margin": 1,
+                            "local_peak": 1, "along_m": -1}
+#: local surface: resolution, radius searched around the answer, and what counts as "elsewhere"
+LOCAL_RES_M = 1.0
+LOCAL_RADIUS_M = 24.0
+NEAR_M = 1.5
+FAR_M = 3.0
+#: a rival farther than this (or turned more than RIVAL_DEG) is a different answer
+RIVAL_M = 2.0
+RIVAL_DEG = 20.0
+#: hypotheses whose score is more than this below the answer's are not listed
+HYPOTHESIS_GAP = 0.08
+MAX_HYPOTHESES = 4
+
+
+# -- evidence ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Evidence:
+    """Features of the answer, and of each runner-up (pose, source, features)."""
+
+    features: dict
+    hypotheses: tuple = ()
+    #: non-empty when the evidence is broken (non-finite scores, nothing observed)
+    problem: str = ""
+
+
+@dataclass(frozen=True)
+class LocalSurface:
+    """NCC around a pose at its heading (``same``) and turned by 180 deg (``flip``)."""
+
+    same: np.ndarray
+    flip: np.ndarray
+    xy: np.ndarray  # (h, w, 2) world position of every placement
+
+
+def best_pose(result) -> Pose2D | None:
+    """The pose p_2m is about: the answer, or the declined result's best alignment pose."""
+    if result.pose is not None:
+        return result.pose
+    al = result.alignment
+    return al.pose if al is not None and al.pose is not None else None
+
+
+def local_surface(query, window, pose: Pose2D, *, radius_m: float = LOCAL_RADIUS_M,
+                  resolution: float = LOCAL_RES_M) -> LocalSurface | None:
+    """The query's masked NCC at every position within ``radius_m`` of ``pose``.
+
+    None when the query and map share no class or the query observed nothing.
+    """
+    from .alignment._ncc import MapSpectrum, masked_ncc
+    from .alignment._search import (common_classes, map_canvas, query_at, rotate_query,
+                                    rotated_canvas_frame, valid_radius_m)
+
+    classes = common_classes(query, window)
+    if not classes or not np.any(query.valid):
+        return None
+    try:
+        layers, valid, qframe = query_at(query, classes, resolution)
+    except ValueError:  # extent not a whole number of metre pixels: use the query's own
+        layers, valid, qframe = query_at(query, classes, query.frame.resolution)
+    if not np.any(valid > 0.5):
+        return None
+    canvas = rotated_canvas_frame(qframe, valid_radius_m(valid > 0.5, qframe))
+    t, m = zip(*(rotate_query(layers, valid, qframe, y, canvas) for y in (pose.yaw, pose.yaw + math.pi)))
+    h = canvas.bounds[2] + radius_m
+    mlayers, _known, frame = map_canvas(window, classes, (pose.x - h, pose.y - h, pose.x + h, pose.y + h),
+                                        qframe.resolution)
+    spec = MapSpectrum(mlayers, canvas.shape)
+    vol = masked_ncc(spec, np.stack(t), np.stack(m))
+    oh, ow = vol.shape[1:]
+    rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
+    d = canvas.shape[0]
+    xy = frame.to_world(np.stack([cc + d / 2, rr + d / 2], -1).astype(float))
+    return LocalSurface(vol[0], vol[1], xy)
+
+
+def _final_states(alignment) -> list[tuple[Pose2D, float]]:
+    """The refined hypotheses of an alignment at its last level (pose, score), best first."""
+    dbg = alignment.debug or {}
+    keys = sorted((k for k in dbg if k.startswith("level") and k.endswith("_states")),
+                  key=lambda k: int(k[5:-7]))
+    out = []
+    if keys:
+        for yaw_deg, xy, score, *_ in dbg[keys[-1]]:
+            out.append((Pose2D(float(xy[0]), float(xy[1]), wrap_angle(math.radians(float(yaw_deg)))),
+                        float(score)))
+    for alt in dbg.get("alternatives") or ():
+        out.append((alt[0], float(alt[1])))
+    return sorted(out, key=lambda ps: -ps[1])
+
+
+def _differs(a: Pose2D, b: Pose2D) -> bool:
+    return (a.distance(b) > RIVAL_M
+            or abs(math.degrees(wrap_angle(a.yaw - b.yaw))) > RIVAL_DEG)
+
+
+def _query_features(query, frames_used: int) -> dict:
+    v = np.asarray(query.valid, bool)
+    n = int(v.sum())
+    if n == 0:
+        return {"valid_frac": 0.0, "structure": 0.0, "classes_seen": 0.0, "frames": float(frames_used)}
+    lay = query.layers[:, v] > 0.5
+    share = lay.mean(axis=1)
+    other = [i for i, c in enumerate(query.classes) if c != "drivable_area"]
+    structure = float(lay[other].any(axis=0).mean()) if other else 0.0
+    return {"valid_frac": float(v.mean()), "structure": math.log1p(100.0 * structure),
+            "classes_seen": float((share > 0.002).sum()), "frames": math.log2(max(1, frames_used))}
+
+
+def _coarse_features(result, pose: Pose2D) -> dict:
+    r = result.retrieval
+    out = {"coarse_margin": float(r.margin), "rank": 0.0}
+    cs = np.asarray(r.cell_scores, float)
+    fin = cs[np.isfinite(cs)]
+    if fin.size > 2 and r.best is not None:
+        top = float(fin.max())
+        spread = float(np.std(fin)) or 1.0
+        out["cell_separation"] = float(np.clip((top - float(np.median(fin))) / spread, 0.0, 10.0))
+    if result.chosen is not None:
+        a = result.aligned[result.chosen]
+        out["rank"] = float(min(a.rank, 3))
+        if a.candidate.pose is not None:
+            out["coarse_shift_m"] = math.log1p(a.candidate.pose.distance(pose))
+    return out
+
+
+def _fine_features(result, pose: Pose2D) -> tuple[dict, list]:
+    """Level-0 margin, final score and the gap to the best rival; the rivals themselves."""
+    out: dict = {}
+    al = result.alignment
+    if al is None:
+        return out, []
+    dbg = al.debug or {}
+    b0, s0 = dbg.get("level0_best"), dbg.get("level0_second")
+    if b0 is not None and s0 is not None and float(b0) > 0:
+        out["level0_margin"] = float(np.clip(1.0 - max(float(s0), 0.0) / float(b0), -1.0, 1.0))
+    states = _final_states(al)
+    rivals: list[tuple[Pose2D, float, str]] = []
+    if states:
+        out["final_score"] = states[0][1] if not _differs(states[0][0], pose) else max(
+            (s for p, s in states if not _differs(p, pose)), default=states[0][1])
+        rivals += [(p, s, "refined") for p, s in states if _differs(p, pose)]
+    for i, a in enumerate(result.aligned):
+        if i == result.chosen or not a.alignment.ok or a.alignment.pose is None:
+            continue
+        other = _final_states(a.alignment) or [(a.alignment.pose, float(a.score))]
+        rivals += [(p, s, f"cell {tuple(a.candidate.cell)}") for p, s in other if _differs(p, pose)]
+    rivals.sort(key=lambda r: -r[1])
+    if rivals and "final_score" in out:
+        out["rival_gap"] = float(np.clip(out["final_score"] - rivals[0][1], -1.0, 1.0))
+    return out, rivals
+
+
+def _local_features(surf: LocalSurface | None, pose: Pose2D) -> tuple[dict, list]:
+    if surf is None:
+        return {}, []
+    d = np.hypot(surf.xy[..., 0] - pose.x, surf.xy[..., 1] - pose.y)
+    inside = d <= LOCAL_RADIUS_M
+    near = d <= NEAR_M
+    same = np.where(inside, surf.same, -np.inf)
+    flip = np.where(inside, surf.flip, -np.inf)
+    peak = float(np.max(np.where(near, same, -np.inf)))
+    far = np.where(d > FAR_M, same, -np.inf)
+    i_far = np.unravel_index(int(np.argmax(far)), far.shape)
+    i_flip = np.unravel_index(int(np.argmax(flip)), flip.shape)
+    c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+    dx, dy = surf.xy[..., 0] - pose.x, surf.xy[..., 1] - pose.y
+    along, across = dx * c + dy * s, -dx * s + dy * c
+    w = np.where(inside, np.clip(surf.same - (peak - 0.03), 0.0, None), 0.0)
+    w = np.where(np.isfinite(w), w, 0.0)
+    sw = float(w.sum()) or 1.0
+    out = {"local_peak": peak, "slide_gap": peak - float(far[i_far]), "flip_gap": peak - float(flip[i_flip]),
+           "along_m": math.sqrt(float((w * along ** 2).sum()) / sw),
+           "across_m": math.sqrt(float((w * across ** 2).sum()) / sw)}
+    slide_pose = Pose2D(float(surf.xy[i_far][0]), float(surf.xy[i_far][1]), pose.yaw)
+    flip_pose = Pose2D(float(surf.xy[i_flip][0]), float(surf.xy[i_flip][1]), wrap_angle(pose.yaw + math.pi))
+    return out, [(slide_pose, float(far[i_far]), "slide"), (flip_pose, float(flip[i_flip]), "flip")]
+
+
+def evidence(result, window) -> Evidence:
+    """The features of ``result``'s best pose (and of its runners-up), from what it holds."""
+    pose = best_pose(result)
+    if pose is None or result.query is None:
+        return Evidence({}, (), "")
+    if not np.any(result.query.valid):
+        return Evidence({}, (), "integrity: the query observed nothing")
+    al = result.alignment
+    if al is not None:
+        surf0 = (al.debug or {}).get("level0_best_surface")
+        if surf0 is not None and np.isnan(np.asarray(surf0, float)).any():
+            return Evidence({}, (), "integrity: the fine stage's score surface holds NaN")
+    if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.yaw)):
+        return Evidence({}, (), "integrity: the pose is not finite")
+    feats = {**MISSING, **_query_features(result.query, result.frames_used), **_coarse_features(result, pose)}
+    fine, rivals = _fine_features(result, pose)
+    surf = local_surface(result.query, window, pose)
+    local, local_rivals = _local_features(surf, pose)
+    if surf is not None and not (np.isfinite(local.get("local_peak", 0.0))):
+        return Evidence({}, (), "integrity: the local score surface is not finite")
+    if surf is None:
+        local = {"local_peak": -1.0, "slide_gap": 0.0, "flip_gap": 0.0, "along_m": LOCAL_RADIUS_M,
+                 "across_m": LOCAL_RADIUS_M}
+    feats.update(fine)
+    feats.update(local)
+    bad = [k for k in FEATURES if not math.isfinite(float(feats[k]))]
+    if bad:
+        return Evidence({}, (), f"integrity: non-finite evidence ({', '.join(bad)})")
+
+    # each runner-up, with itself as the answer and the answer as its rival
+    hyps = []
+    for p, score, src in local_rivals:
+        gap_key = "slide_gap" if src == "slide" else "flip_gap"
+        if not (math.isfinite(score) and feats["local_peak"] - score <= HYPOTHESIS_GAP):
+            continue
+        f = dict(feats, **{gap_key: score - feats["local_peak"], "local_peak": score})
+        hyps.append((p, src, f))
+    if "final_score" in fine:
+        for p, score, src in rivals:
+            if fine["final_score"] - score > HYPOTHESIS_GAP:
+                continue
+            gap = score - fine["final_score"]
+            f = dict(feats, rival_gap=gap, final_score=score, local_peak=feats["local_peak"] + gap)
+            hyps.append((p, src, f))
+    return Evidence(feats, tuple(hyps), "")
+
+
+# -- the model --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class P2MModel:
+    """Standardised features -> logistic regression -> (optional) isotonic map, as a table."""
+
+    features: tuple[str, ...]
+    mean: np.ndarray
+    scale: np.ndarray
+    coef: np.ndarray
+    intercept: float
+    iso_x: np.ndarray | None = None
+    iso_y: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+    #: the range each feature took in the tuning data: inputs are clipped to it, so a linear
+    #: model never extrapolates (a perfect score 1.0 beyond every tuning sample is no proof)
+    lo: np.ndarray | None = None
+    hi: np.ndarray | None = None
+
+    def logistic(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, float)
+        if self.lo is not None:
+            X = np.clip(X, self.lo, self.hi)
+        z = ((X - self.mean) / self.scale) @ self.coef + self.intercept
+        return 1.0 / (1.0 + np.exp(-np.clip(z, -40.0, 40.0)))
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        p = self.logistic(np.atleast_2d(X))
+        if self.iso_x is not None:
+            p = np.interp(p, self.iso_x, self.iso_y)
+        return np.clip(p, 0.0, 1.0)
+
+    def p(self, features: Mapping[str, float]) -> float:
+        return float(self.predict(np.array([[float(features[k]) for k in self.features]]))[0])
+
+    def to_dict(self) -> dict:
+        out = {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+               "coef": self.coef.tolist(), "intercept": float(self.intercept),
+               "isotonic": (None if self.iso_x is None else
+                            {"x": self.iso_x.tolist(), "y": self.iso_y.tolist()}),
+               "missing": {k: MISSING[k] for k in self.features if k in MISSING},
+               "range": None if self.lo is None else {"lo": self.lo.tolist(), "hi": self.hi.tolist()}}
+        out.update(meta=self.meta)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping, *, where: str = "table") -> "P2MModel":
+        try:
+            feats = tuple(d["features"])
+            unknown = [f for f in feats if f not in FEATURES]
+            if unknown:
+                raise ConfigError(f"{where}: unknown features {unknown} (this code knows {list(FEATURES)})")
+            iso, rng = d.get("isotonic"), d.get("range")
+            m = cls(feats, np.asarray(d["mean"], float), np.asarray(d["scale"], float),
+                    np.asarray(d["coef"], float), float(d["intercept"]),
+                    None if iso is None else np.asarray(iso["x"], float),
+                    None if iso is None else np.asarray(iso["y"], float), dict(d.get("meta") or {}),
+                    None if rng is None else np.asarray(rng["lo"], float),
+                    None if rng is None else np.asarray(rng["hi"], float))
+        except (KeyError, TypeError, ValueError) as e:
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(f"{where}: malformed p_2m table ({type(e).__name__}: {e})") from None
+        if not (len(m.mean) == len(m.scale) == len(m.coef) == len(feats)):
+            raise ConfigError(f"{where}: mean/scale/coef need {len(feats)} values each")
+        return m
+
+
+def _logistic_fit(Z: np.ndarray, y: np.ndarray, w: np.ndarray, l2: float,
+                  bounds=None) -> tuple[np.ndarray, float]:
+    from scipy.optimize import minimize
+
+    n, k = Z.shape
+
+    def loss(theta):
+        z = Z @ theta[:k] + theta[k]
+        # log(1 + e^z) - y z, stably
+        ll = np.logaddexp(0.0, z) - y * z
+        p = 1.0 / (1.0 + np.exp(-np.clip(z, -40, 40)))
+        g = w * (p - y)
+        val = float((w * ll).sum() / w.sum() + 0.5 * l2 * theta[:k] @ theta[:k])
+        grad = np.concatenate([Z.T @ g / w.sum() + l2 * theta[:k], [g.sum() / w.sum()]])
+        return val, grad
+
+    res = minimize(loss, np.zeros(k + 1), jac=True, method="L-BFGS-B", bounds=bounds,
+                   options={"maxiter": 2000})
+    return res.x[:k], float(res.x[k])
+
+
+def _isotonic(p: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Knots of the increasing step function that best fits y against p (ties pooled).
+
+    One pseudo-hit at p = 0 and one pseudo-miss at p = 1 keep the end blocks off exactly 0
+    and 1: a finite tuning set never shows that a pose cannot be right (or wrong).
+    """
+    from scipy.optimize import isotonic_regression
+
+    p = np.r_[0.0, np.asarray(p, float), 1.0]
+    y = np.r_[1.0, np.asarray(y, float), 0.0]
+    order = np.argsort(p, kind="stable")
+    ps, ys = p[order], y[order].astype(float)
+    # pool equal p first so that a tie never gets two values
+    ux, inv = np.unique(ps, return_inverse=True)
+    cnt = np.bincount(inv).astype(float)
+    ym = np.bincount(inv, weights=ys) / cnt
+    fit = isotonic_regression(ym, weights=cnt, increasing=True).x
+    # knots at the ends of each constant block, and the block values
+    keep = np.r_[True, np.diff(fit) != 0] | np.r_[np.diff(fit) != 0, True]
+    x, v = ux[keep], fit[keep]
+    return x, v
+
+
+def fit_model(X: np.ndarray, y: np.ndarray, *, features: Sequence[str] = FEATURES, l2: float = 1e-2,
+              isotonic: np.ndarray | None = None, meta: Mapping | None = None) -> P2MModel:
+    """Fit the table on features ``X`` (n, k) and labels ``y`` (within 2 m).
+
+    ``isotonic``: out-of-fold logistic probabilities of the same samples; when given, an
+    isotonic map from those to ``y`` follows the logistic model (cross-fitted, so the
+    recalibration does not learn the logistic model's in-sample optimism).
+    """
+    X, y = np.asarray(X, float), np.asarray(y, float)
+    mean = X.mean(axis=0)
+    scale = X.std(axis=0)
+    scale = np.where(scale > 1e-9, scale, 1.0)
+    Z = (X - mean) / scale
+    bounds = [((0.0, None) if MONOTONE.get(f) == 1 else (None, 0.0) if MONOTONE.get(f) == -1 else (None, None))
+              for f in features] + [(None, None)]
+    coef, b = _logistic_fit(Z, y, np.ones(len(y)), l2, bounds)
+    ix = iy = None
+    if isotonic is not None:
+        ix, iy = _isotonic(np.asarray(isotonic, float), y)
+    return P2MModel(tuple(features), mean, scale, coef, b, ix, iy, dict(meta or {}), X.min(axis=0), X.max(axis=0))
+
+
+# -- tables and the localizer's hook -------------------------------------------------------------
+def family_of(config) -> str:
+    """Which fitted table a localizer configuration uses: ``lidar`` for the lidar and fusion
+    segmenters, ``fast`` for everything else (query rasters)."""
+    return "lidar" if config.segmenter.name in ("lidar", "fusion") else "fast"
+
+
+@functools.lru_cache(maxsize=8)
+def _load(path: str) -> P2MModel:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"p_2m table not found: {p} (fit it with eval/fit_p2m.py, or set "
+                          "calibration=none)")
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}:{e.lineno}: malformed JSON ({e.msg})") from None
+    return P2MModel.from_dict(data, where=str(p))
+
+
+def load_model(config) -> P2MModel | None:
+    """The table ``config.calibration`` names (None for ``none``); loaded once per path."""
+    name = config.calibration
+    if name == "none":
+        return None
+    path = CALIBRATION_DIR / f"{family_of(config)}.json" if name == "auto" else Path(name)
+    return _load(str(path))
+
+
+def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float]]) -> tuple[float, list]:
+    """(p of the answer, hypotheses): far-apart poses only, best first, at most MAX_HYPOTHESES.
+
+    The poses are mutually exclusive (more than 2 m apart), so their probabilities cannot
+    sum above 1: when the model's values do (two poses, each as good as the other), all of
+    them are scaled down together. A tie with k rivals leaves the answer about 1 / (k + 1).
+    """
+    from .dataset import Hypothesis
+
+    kept: list[tuple[Pose2D, float]] = []
+    for pose, p in sorted(hyps, key=lambda h: -h[1]):
+        if len(kept) >= MAX_HYPOTHESES:
+            break
+        if not _differs(pose, answer) or any(not _differs(pose, k) for k, _ in kept):
+            continue
+        kept.append((pose, p))
+    total = p_answer + sum(p for _, p in kept)
+    f = 1.0 / total if total > 1.0 else 1.0
+    return p_answer * f, [Hypothesis(pose, round(float(p * f), 4)) for pose, p in kept]
+
+
+def assess(result, window, config):
+    """``result`` with its ``p_2m`` and ``hypotheses`` filled (a new LocalizationResult).
+
+    Broken evidence (NaN score surface, an empty query) turns the result into a declined
+    one with the reason and p_2m 0.
+    """
+    model = load_model(config)
+    if model is None:
+        return result
+    ev = evidence(result, window)
+    if ev.problem:
+        reason = "; ".join(r for r in (result.reason, ev.problem) if r)
+        return replace(result, ok=False, pose=None, reason=reason, p_2m=0.0, hypotheses=())
+    if not ev.features:
+        return replace(result, p_2m=0.0, hypotheses=())
+    pose = best_pose(result)
+    p, hyps = _coherent(pose, model.p(ev.features), [(h, model.p(f)) for h, _src, f in ev.hypotheses])
+    return replace(result, p_2m=p, hypotheses=tuple(hyps))

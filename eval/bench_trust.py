@@ -1,0 +1,212 @@
+"""Integrity of p_2m on held-out seeds: calibration, coverage/precision, sure-and-wrong, cost.
+
+Writes ``eval/results/trust.md``. Reproduce with::
+
+    PYTHONPATH=. .venv/bin/python eval/bench_trust.py
+
+Held-out sets (seeds >= 100; eval/fit_p2m.py fits on seeds < 100 only):
+
+* synthetic noisy and hard (two towns each), preset ``fast``;
+* real-map noisy: ground-truth queries on the four real maps (``eval/bench_realmaps.py``'s
+  MAPS), preset ``fast``;
+* simulated lidar (noisy), preset ``lidar``; simulated lidar + camera, preset ``fusion``;
+* the real Argoverse 2 sweeps (``bevclassic.builders.build_av2``; every sweep in windows
+  placed by seeds 100..), preset ``lidar``.
+
+Every run goes through :func:`bevclassic.evaluate.evaluate`, so the numbers are the ones
+``bevclassic eval`` writes (``metrics.json["splits"]["overall"]["integrity"]``).
+Datasets and runs live under ``runs/trust`` (``--work``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "eval"))
+
+#: name -> (kind, level, seeds, samples per seed, preset)
+SETS = {
+    "synthetic noisy": ("synth", "noisy", (101, 102), 60, "fast"),
+    "synthetic hard": ("synth", "hard", (103, 104), 50, "fast"),
+    "real-map noisy": ("realmaps", "noisy", (101,), 30, "fast"),
+    "lidar (simulated) noisy": ("synth-lidar", "noisy", (121,), 50, "lidar"),
+    "fusion (simulated) noisy": ("synth-fusion", "noisy", (122,), 20, "fusion"),
+    "AV2 real sweeps": ("av2", "real", tuple(range(100, 110)), 2, "lidar"),
+}
+REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
+
+
+def datasets(kind: str, level: str, seeds, samples: int, data: Path, work: Path) -> list[Path]:
+    from bevclassic.dataset import Dataset
+
+    out = []
+    jobs = [(m, s) for m in (REAL_MAPS if kind == "realmaps" else (kind,)) for s in seeds]
+    for m, seed in jobs:
+        assert seed >= 100, "reporting seeds are >= 100"
+        d = work / "data" / f"{m}_{level}_s{seed}_n{samples}"
+        out.append(d)
+        if (d / "samples.jsonl").is_file():
+            try:
+                Dataset(d)
+                continue
+            except Exception:  # noqa: BLE001 - half-written: rebuild
+                pass
+        if kind.startswith("synth"):
+            from bevclassic.synth import write_dataset
+
+            sensors = {"synth": (), "synth-lidar": ("lidar",), "synth-fusion": ("lidar", "camera")}[kind]
+            write_dataset(d, seed=seed, samples=samples, level=level, sensors=sensors, overwrite=True)
+        elif kind == "av2":
+            from bevclassic.builders import build_av2
+
+            build_av2(data / "av2-pit-7fab2350", d, seed=seed, lidar="derived", history=0, overwrite=True)
+        else:
+            from bench_realmaps import MAPS
+            from bevclassic.builders import build_from_map
+            from bevclassic.vector import read_vector_map
+
+            rel, fmt = MAPS[m]
+            build_from_map(read_vector_map(data / rel, fmt), d, samples=samples, level=level, seed=seed,
+                           name=m, overwrite=True)
+    return out
+
+
+def run_set(name: str, spec, data: Path, work: Path) -> dict:
+    """Evaluate every dataset of a set; pooled sample scores and integrity metrics."""
+    from bevclassic.dataset import Dataset, read_predictions
+    from bevclassic.evaluate import evaluate
+    from bevclassic.metrics import integrity, score_sample
+    from bevclassic.presets import resolve
+
+    kind, level, seeds, samples, preset = spec
+    label, cfg = resolve(preset)
+    scores, hyps, cpu, cpu_int = [], [], [], []
+    for d in datasets(kind, level, seeds, samples, data, work):
+        run = evaluate(d, work / "runs" / f"{d.name}_{preset}", cfg, label=label, plots=False)
+        ds = Dataset(d)
+        preds = read_predictions(Path(run.out) / "predictions.jsonl")
+        for s in ds.samples:
+            p = preds.get(s.id)
+            scores.append(score_sample(s, ds.grid(s), p))
+            if p is not None:
+                hyps.append(len(p.hypotheses))
+                cpu.append(float(p.extra.get("cpu_s") or 0.0))
+                cpu_int.append(float((p.extra.get("stage_s") or {}).get("integrity") or 0.0))
+    m = integrity(scores)
+    n = len(scores)
+    errs = [s.pose_error_m for s in scores]
+    within = sum(1 for e in errs if e <= 2.0)
+    off2 = [(s.p_2m or 0.0) for s in scores if not s.pose_error_m <= 2.0]
+    return {"name": name, "preset": preset, "seeds": list(seeds), "n": n, "r2": within / max(n, 1),
+            "integrity": m, "max_p_off_2m": max(off2) if off2 else None,
+            "off2_p_ge_0_5": sum(1 for p in off2 if p >= 0.5),
+            "mean_hypotheses": sum(hyps) / max(len(hyps), 1),
+            "cpu_ms": 1000 * sum(cpu) / max(len(cpu), 1), "integrity_ms": 1000 * sum(cpu_int) / max(len(cpu_int), 1)}
+
+
+def cost(data: Path, work: Path, n: int = 30) -> dict:
+    """CPU of p_2m (features + model + hypotheses) against the rest of the query, one process."""
+    from bevclassic import integrity
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer, LocalizerConfig
+    from bevclassic.presets import resolve
+
+    d = datasets("synth", "noisy", (101,), SETS["synthetic noisy"][3], data, work)[0]
+    ds = Dataset(d)
+    _, cfg = resolve("fast", {"calibration": "none"})
+    loc = Localizer(cfg)
+    full = LocalizerConfig.from_mapping(resolve("fast")[1])
+    base = extra = 0.0
+    for s in ds.samples[:n]:
+        t0 = time.process_time()
+        r = loc.localize_sample(ds, s)
+        t1 = time.process_time()
+        window = ds.load_window(s)[0]
+        t2 = time.process_time()
+        integrity.assess(r, window, full)
+        t3 = time.process_time()
+        base += t1 - t0
+        extra += t3 - t2
+    return {"n": n, "query_ms": 1000 * base / n, "p2m_ms": 1000 * extra / n, "ratio": extra / base}
+
+
+def _pct(v):
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def _default_data() -> str:
+    """``../shared/data`` beside the checkout, or two levels up (a worktree under ``wt/``)."""
+    for base in (REPO.parent, REPO.parent.parent):
+        if (base / "shared" / "data").is_dir():
+            return str(base / "shared" / "data")
+    return str(REPO.parent / "shared" / "data")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or _default_data(),
+                    help="real data folder (default: BEVCLASSIC_DATA, else ../shared/data or ../../shared/data)")
+    ap.add_argument("--work", default=str(REPO / "runs" / "trust"))
+    ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
+    ap.add_argument("--out", default=str(REPO / "eval" / "results" / "trust.md"))
+    ap.add_argument("--skip-cost", action="store_true", help="do not measure the CPU cost of p_2m")
+    args = ap.parse_args(argv)
+    data, work = Path(args.data), Path(args.work)
+    rows = []
+    for name in args.sets:
+        r = run_set(name, SETS[name], data, work)
+        rows.append(r)
+        print(json.dumps({k: v for k, v in r.items() if k != "integrity"}), flush=True)
+    c = cost(data, work) if not args.skip_cost else None
+    tables = {}
+    for fam in ("fast", "lidar"):
+        p = REPO / "bevclassic" / "calibration" / f"{fam}.json"
+        if p.is_file():
+            tables[fam] = json.loads(p.read_text())["meta"]
+    cmd = "PYTHONPATH=. .venv/bin/python eval/bench_trust.py" + (
+        "" if args.sets == list(SETS) else " --sets " + " ".join(f"'{s}'" for s in args.sets))
+    lines = ["# p_2m integrity on held-out seeds", "",
+             f"Command: `{cmd}` (datasets and runs under `runs/trust`; data from `BEVCLASSIC_DATA` or "
+             "`../shared/data`). p_2m tables: " + "; ".join(
+                 f"`{f}` fitted at {m.get('commit', '?')} by `{m.get('command', '?')}` on seeds "
+                 f"{sorted({s['seed'] for s in m.get('sets', [])})}" for f, m in tables.items()) + ".", "",
+             "Within 2 m = the written (or best) pose within 2 m of the truth. ECE over 10 equal-width bins. "
+             "Coverage = share of all samples with p_2m >= t; precision = share of those within 2 m. "
+             "Sure-and-wrong = p_2m >= 0.9 and more than 10 m off.", "",
+             "| set | preset | seeds | samples | within 2 m % | ECE | Brier | cov@0.5 % | prec@0.5 % | cov@0.9 % "
+             "| prec@0.9 % | cov@0.99 % | prec@0.99 % | sure-and-wrong | >2 m off with p>=0.5 | max p_2m >2 m off "
+             "| hypotheses/sample |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        m, at = r["integrity"], r["integrity"]["at"]
+        lines.append(
+            f"| {r['name']} | {r['preset']} | {','.join(map(str, r['seeds']))} | {r['n']} | {_pct(r['r2'])} | "
+            f"{m['ece']:.3f} | {m['brier']:.3f} | "
+            + " | ".join(f"{_pct(at[t]['coverage'])} | {_pct(at[t]['precision'])}" for t in ("0.5", "0.9", "0.99"))
+            + f" | {m['sure_and_wrong']} | {r['off2_p_ge_0_5']} | "
+            + ("-" if r["max_p_off_2m"] is None else f"{r['max_p_off_2m']:.3f}")
+            + f" | {r['mean_hypotheses']:.2f} |")
+    lines += ["", "## Cost", ""]
+    if c is not None:
+        lines += [f"CPU (time.process_time, one process, first {c['n']} samples of synthetic noisy seed 101): the "
+              f"query without p_2m {c['query_ms']:.0f} ms, p_2m (features, local surface, model, hypotheses) "
+              f"{c['p2m_ms']:.1f} ms = {100 * c['ratio']:.1f} % of it.", ""]
+    lines += ["Per-set CPU ms per query (whole query, from predictions' cpu_s) and the integrity stage's wall ms:", "",
+              "| set | CPU ms/query | integrity wall ms |", "|---|---|---|"]
+    lines += [f"| {r['name']} | {r['cpu_ms']:.0f} | {r['integrity_ms']:.1f} |" for r in rows]
+    notes = REPO / "eval" / "results" / "trust_notes.md"
+    if notes.is_file():
+        lines += ["", notes.read_text().rstrip()]
+    Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

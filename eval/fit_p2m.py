@@ -1,0 +1,280 @@
+"""Fit the p_2m tables (bevclassic/calibration/<family>.json) on tuning data only.
+
+Reproduce (the lead re-runs this after any change of the fine stage)::
+
+    PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family fast lidar
+
+Tuning data (seeds < 100 only; eval/bench_trust.py reports on seeds >= 100):
+
+* ``fast``: synthetic towns, levels clean / noisy / hard, one frame, and noisy with 4
+  frames; ground-truth queries on the real maps (``eval/bench_realmaps.py``'s MAPS,
+  built by ``bevclassic.builders.build_from_map``), noisy and hard; preset ``fast``.
+* ``lidar``: synthetic towns with simulated lidar, noisy and hard; preset ``lidar``.
+
+Each sample is localized with ``calibration=none``; :func:`bevclassic.integrity.evidence`
+gives the features of the best pose, the label is "within 2 m of the truth". The fit:
+standardised features, L2 logistic regression (the strength picked by grouped
+cross-validation over the datasets), then isotonic recalibration on the out-of-fold
+logistic probabilities when that measures better (ECE + Brier, out of fold).
+Datasets and feature tables are cached under ``runs/p2m`` (``--work``); everything is
+deterministic (fixed seeds, fixed folds).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "eval"))
+
+from bevclassic import integrity  # noqa: E402
+
+#: (name, kind, level, seed, samples, frames); kind "synth", "synth-lidar" or a MAPS name
+SETS = {
+    "fast": [
+        ("synth_clean_s11", "synth", "clean", 11, 25, 1),
+        ("synth_noisy_s12", "synth", "noisy", 12, 40, 1),
+        ("synth_noisy_s13", "synth", "noisy", 13, 40, 1),
+        ("synth_hard_s14", "synth", "hard", 14, 40, 1),
+        ("synth_hard_s15", "synth", "hard", 15, 25, 1),
+        ("synth_noisy_f4_s16", "synth", "noisy", 16, 25, 4),
+        ("av2_noisy_s1", "av2-pit", "noisy", 1, 20, 1),
+        ("onenorth_noisy_s1", "nuscenes-onenorth", "noisy", 1, 20, 1),
+        ("holland_noisy_s1", "nuscenes-hollandvillage", "noisy", 1, 20, 1),
+        ("karlsruhe_noisy_s1", "lanelet2-karlsruhe", "noisy", 1, 20, 1),
+        ("av2_hard_s2", "av2-pit", "hard", 2, 8, 1),
+        ("onenorth_hard_s2", "nuscenes-onenorth", "hard", 2, 8, 1),
+        ("holland_hard_s2", "nuscenes-hollandvillage", "hard", 2, 8, 1),
+        ("karlsruhe_hard_s2", "lanelet2-karlsruhe", "hard", 2, 8, 1),
+    ],
+    "lidar": [
+        ("lidar_noisy_s21", "synth-lidar", "noisy", 21, 35, 1),
+        ("lidar_noisy_s22", "synth-lidar", "noisy", 22, 35, 1),
+        ("lidar_hard_s23", "synth-lidar", "hard", 23, 30, 1),
+    ],
+}
+PRESET = {"fast": "fast", "lidar": "lidar"}
+L2_GRID = (1e-3, 1e-2, 3e-2, 1e-1, 3e-1)
+FOLDS = 5
+
+
+def build(spec, data: Path, work: Path) -> Path:
+    """The dataset of one set (built once, cached)."""
+    from bevclassic.dataset import Dataset
+
+    name, kind, level, seed, samples, frames = spec
+    if seed >= 100:
+        raise SystemExit(f"{name}: seed {seed} is a reporting seed; tuning uses seeds < 100")
+    out = work / "data" / name
+    if (out / "samples.jsonl").is_file():
+        try:
+            if len(Dataset(out)) == samples:
+                return out
+        except Exception:  # noqa: BLE001 - half-written: rebuild
+            pass
+    if kind in ("synth", "synth-lidar"):
+        from bevclassic.synth import write_dataset
+
+        write_dataset(out, seed=seed, samples=samples, level=level, frames=frames, overwrite=True,
+                      sensors=("lidar",) if kind == "synth-lidar" else ())
+    else:
+        from bench_realmaps import MAPS
+        from bevclassic.builders import build_from_map
+        from bevclassic.vector import read_vector_map
+
+        rel, fmt = MAPS[kind]
+        build_from_map(read_vector_map(data / rel, fmt), out, samples=samples, level=level, seed=seed,
+                       frames=frames, name=kind, overwrite=True)
+    return out
+
+
+def features_of(ds_dir: Path, preset: str, frames: int) -> tuple[list[list[float]], list[float], list[str]]:
+    """Localize every sample; (feature rows, pose errors, sample ids)."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    ds = Dataset(ds_dir)
+    _, cfg = resolve(preset, {"frames": frames, "calibration": "none"})
+    loc = Localizer(cfg)
+    rows, errs, ids = [], [], []
+    cache: dict = {}
+    for s in ds.samples:
+        r = loc.localize_sample(ds, s)
+        key = (s.map, ds.window_bounds(s))
+        if key not in cache:
+            cache.clear()
+            cache[key] = ds.load_window(s)[0]
+        ev = integrity.evidence(r, cache[key])
+        pose = integrity.best_pose(r)
+        if not ev.features or pose is None:
+            continue  # no pose: p_2m is 0 by definition, nothing to learn
+        rows.append([float(ev.features[k]) for k in integrity.FEATURES])
+        errs.append(float(pose.distance(s.pose)))
+        ids.append(s.id)
+    return rows, errs, ids
+
+
+def _collect(job):
+    spec, data, work, preset, reuse = job
+    t0 = time.process_time()
+    ds = build(spec, data, work)
+    cache = work / "features" / f"{spec[0]}.json"
+    code = _code_hash()
+    if cache.is_file():
+        old = json.loads(cache.read_text())
+        if old.get("features") == list(integrity.FEATURES) and (old.get("code") == code or reuse):
+            return old
+    rows, errs, ids = features_of(ds, preset, spec[5])
+    out = {"set": spec[0], "features": list(integrity.FEATURES), "rows": rows, "errors_m": errs, "ids": ids,
+           "code": code, "cpu_s": time.process_time() - t0}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(out))
+    return out
+
+
+def calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
+    """ECE over equal-width bins, weighted by bin count (the format's definition)."""
+    idx = np.minimum((p * bins).astype(int), bins - 1)
+    return float(sum(abs(p[idx == b].mean() - y[idx == b].mean()) * (idx == b).sum()
+                     for b in range(bins) if (idx == b).any()) / len(p))
+
+
+def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
+    """Logistic probabilities of each sample from a model fitted without its fold."""
+    ug = sorted(set(groups))
+    fold_of = {g: i % FOLDS for i, g in enumerate(ug)}
+    folds = np.array([fold_of[g] for g in groups])
+    # also split inside each dataset, so that every fold holds every kind of set
+    folds = (folds + np.arange(len(y))) % FOLDS
+    p = np.zeros(len(y))
+    for f in range(FOLDS):
+        tr, te = folds != f, folds == f
+        m = integrity.fit_model(X[tr], y[tr], l2=l2)
+        p[te] = m.predict(X[te])
+    return p
+
+
+def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
+    scores = {}
+    for l2 in L2_GRID:
+        p = out_of_fold(X, y, groups, l2)
+        scores[l2] = (calibration_error(p, y) + float(np.mean((p - y) ** 2)), p)
+    l2 = min(scores, key=lambda k: scores[k][0])
+    p_oof = scores[l2][1]
+    # isotonic after logistic, judged out of fold: fit the isotonic map on all folds but one
+    folds = np.arange(len(y)) % FOLDS
+    p_iso = np.zeros(len(y))
+    for f in range(FOLDS):
+        tr, te = folds != f, folds == f
+        ix, iy = integrity._isotonic(p_oof[tr], y[tr])
+        p_iso[te] = np.interp(p_oof[te], ix, iy)
+    logistic_score = scores[l2][0]
+    iso_score = calibration_error(p_iso, y) + float(np.mean((p_iso - y) ** 2))
+    use_iso = iso_score < logistic_score
+    report = {"l2": l2, "cv_logistic": {"ece": calibration_error(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
+              "cv_isotonic": {"ece": calibration_error(p_iso, y), "brier": float(np.mean((p_iso - y) ** 2))},
+              "isotonic": bool(use_iso)}
+    model = integrity.fit_model(X, y, l2=l2, isotonic=p_oof if use_iso else None, meta={**meta, "cv": report})
+    return model, report
+
+
+def _code_hash() -> str:
+    """Hash of the package's Python sources: a cached feature table is reused only for
+    exactly the code that computed it (a changed fine stage recomputes everything)."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for f in sorted((REPO / "bevclassic").rglob("*.py")):
+        h.update(str(f.relative_to(REPO)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _git_commit() -> str:
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "bevclassic"], cwd=REPO,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _default_data() -> str:
+    """``../shared/data`` beside the checkout, or two levels up (a worktree under ``wt/``)."""
+    for base in (REPO.parent, REPO.parent.parent):
+        if (base / "shared" / "data").is_dir():
+            return str(base / "shared" / "data")
+    return str(REPO.parent / "shared" / "data")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--family", nargs="+", default=["fast", "lidar"], choices=sorted(SETS))
+    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or _default_data(),
+                    help="real data folder (default: BEVCLASSIC_DATA, else ../shared/data or ../../shared/data)")
+    ap.add_argument("--work", default=str(REPO / "runs" / "p2m"))
+    ap.add_argument("--workers", type=int, default=1, help="processes (one set each); default 1")
+    ap.add_argument("--fresh", action="store_true", help="recompute the cached feature tables")
+    ap.add_argument("--reuse-features", action="store_true",
+                    help="reuse cached feature tables even if the code changed (development only: a "
+                    "table fitted so records the commit but may not match it)")
+    ap.add_argument("--out", default=str(integrity.CALIBRATION_DIR))
+    ap.add_argument("--only", nargs="+", default=None, metavar="SET",
+                    help="only compute (and cache) the feature tables of these sets, in this order; no fit")
+    args = ap.parse_args(argv)
+    data, work = Path(args.data), Path(args.work)
+    if args.fresh:
+        for f in (work / "features").glob("*.json"):
+            f.unlink()
+    if args.only:
+        specs = {s[0]: (s, fam) for fam in SETS for s in SETS[fam]}
+        for name in args.only:
+            spec, fam = specs[name]
+            t = _collect((spec, data, work, PRESET[fam], args.reuse_features))
+            print(f"{name}: {len(t['rows'])} samples, {sum(e <= 2 for e in t['errors_m'])} within 2 m", flush=True)
+        return 0
+    for fam in args.family:
+        t0 = time.time()
+        jobs = [(spec, data, work, PRESET[fam], args.reuse_features) for spec in SETS[fam]]
+        if args.workers > 1:
+            from multiprocessing import get_context
+
+            with get_context("spawn").Pool(args.workers) as pool:
+                tables = pool.map(_collect, jobs, chunksize=1)
+        else:
+            tables = [_collect(j) for j in jobs]
+        X = np.array([r for t in tables for r in t["rows"]], float)
+        err = np.array([e for t in tables for e in t["errors_m"]], float)
+        y = (err <= 2.0).astype(float)
+        groups = [t["set"] for t in tables for _ in t["rows"]]
+        cmd = "PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family " + " ".join(args.family)
+        meta = {"family": fam, "reused_stale_features": bool(args.reuse_features), "preset": PRESET[fam], "command": cmd, "commit": _git_commit(),
+                "sets": [dict(zip(("name", "kind", "level", "seed", "samples", "frames"), s)) for s in SETS[fam]],
+                "n": int(len(y)), "positives": int(y.sum()),
+                "label": "best pose within 2 m of the truth"}
+        model, rep = select_and_fit(X, y, groups, meta)
+        out = Path(args.out) / f"{fam}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(model.to_dict(), indent=1) + "\n", encoding="utf-8")
+        coefs = ", ".join(f"{k} {c:+.2f}" for k, c in zip(model.features, model.coef))
+        print(f"{fam}: n={len(y)} within 2 m {y.mean():.3f}; l2={rep['l2']}; out-of-fold ECE logistic "
+              f"{rep['cv_logistic']['ece']:.3f} / +isotonic {rep['cv_isotonic']['ece']:.3f} -> "
+              f"{'isotonic' if rep['isotonic'] else 'logistic'}; wrote {out} ({time.time() - t0:.0f} s)\n"
+              f"  coefficients: {coefs}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

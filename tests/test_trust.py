@@ -1,0 +1,169 @@
+"""p_2m: the committed tables load and behave, the localizer fills p_2m and hypotheses on every
+result (low with an along-road hypothesis on one straight road, high on a unique junction), and
+broken evidence (NaN surface, empty query) is declined with p_2m 0."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bevclassic import integrity
+from bevclassic.errors import ConfigError
+from bevclassic.geometry import MapFrame, Pose2D
+from bevclassic.grid import SearchGrid
+from bevclassic.localizer import Localizer, LocalizerConfig
+from bevclassic.presets import resolve
+from bevclassic.raster import CLASSES, MapRaster, render_query
+from bevclassic.stages import Alignment, SensorInput
+
+
+def _model(family: str) -> integrity.P2MModel:
+    return integrity._load(str(integrity.CALIBRATION_DIR / f"{family}.json"))
+
+
+def _typical(model) -> dict:
+    return dict(zip(model.features, model.mean))
+
+
+@pytest.mark.parametrize("family", ["fast", "lidar"])
+def test_table_loads_and_is_monotone_in_its_main_evidence(family):
+    m = _model(family)
+    assert m.features == integrity.FEATURES
+    assert m.meta["command"].startswith("PYTHONPATH=. .venv/bin/python eval/fit_p2m.py")
+    assert all(s["seed"] < 100 for s in m.meta["sets"])  # fitted on tuning seeds only
+    base = _typical(m)
+    # more margin against the runner-up along the road, against the flip and against other
+    # refined hypotheses never lowers p_2m; a longer ridge along the heading never raises it
+    for key, sign in (("slide_gap", 1), ("flip_gap", 1), ("rival_gap", 1), ("along_m", -1)):
+        vals = np.linspace(base[key] - 2 * m.scale[m.features.index(key)],
+                           base[key] + 2 * m.scale[m.features.index(key)], 9)
+        ps = [m.p(dict(base, **{key: float(v)})) for v in vals]
+        assert all(sign * (b - a) >= -1e-12 for a, b in zip(ps, ps[1:])), (key, ps)
+    # a ridge along the road and ties everywhere (what one straight road gives) vs a unique peak
+    lo = m.p(dict(base, slide_gap=0.0, flip_gap=0.0, rival_gap=0.0, level0_margin=0.0, coarse_margin=0.0,
+                  along_m=12.0))
+    hi = m.p(dict(base, slide_gap=0.3, flip_gap=0.5, rival_gap=0.2, level0_margin=0.4, coarse_margin=0.3,
+                  along_m=0.3))
+    assert lo < 0.5 < hi
+
+
+def test_table_records_a_fit_that_reproduces():
+    """Fitting the committed procedure on a fixed feature table gives the same model."""
+    rng = np.random.default_rng(3)
+    n = 400
+    X = rng.normal(size=(n, len(integrity.FEATURES)))
+    z = 2.5 * X[:, integrity.FEATURES.index("slide_gap")] - 1.5 * X[:, integrity.FEATURES.index("along_m")]
+    y = (rng.random(n) < 1 / (1 + np.exp(-z))).astype(float)
+    a = integrity.fit_model(X, y, l2=0.01)
+    b = integrity.P2MModel.from_dict(json.loads(json.dumps(a.to_dict())))
+    np.testing.assert_allclose(b.predict(X), a.predict(X))
+    assert a.coef[integrity.FEATURES.index("slide_gap")] > 1.5
+    assert a.coef[integrity.FEATURES.index("along_m")] < -0.8
+    # cross-fitted isotonic recalibration: increasing, in [0, 1], calibrated in sample
+    c = integrity.fit_model(X, y, l2=0.01, isotonic=a.predict(X))
+    p = c.predict(X)
+    assert np.all(np.diff(c.iso_y) >= 0) and p.min() >= 0 and p.max() <= 1
+    assert abs(p.mean() - y.mean()) < 0.01
+
+
+def test_malformed_table_is_a_config_error(tmp_path):
+    bad = tmp_path / "t.json"
+    bad.write_text('{"features": ["nope"], "mean": [0], "scale": [1], "coef": [1], "intercept": 0}')
+    with pytest.raises(ConfigError, match="unknown features"):
+        Localizer({"calibration": str(bad)})
+    with pytest.raises(ConfigError, match="not found"):
+        Localizer({"calibration": str(tmp_path / "missing.json")})
+    with pytest.raises(ConfigError):
+        LocalizerConfig.from_mapping({"accept_p_2m": 1.5})
+
+
+# -- scenes --------------------------------------------------------------------------------
+WINDOW = (0.0, 0.0, 500.0, 500.0)
+
+
+def _straight_road_window() -> MapRaster:
+    """One straight east-west road (drivable area, a solid divider) across the window."""
+    frame = MapFrame(WINDOW, 0.5)
+    layers = np.zeros((len(CLASSES),) + frame.shape, bool)
+    h = frame.shape[0]
+    rows = slice(h // 2 - 12, h // 2 + 12)  # 12 m wide
+    layers[CLASSES.index("drivable_area"), rows] = True
+    layers[CLASSES.index("divider"), h // 2 - 1:h // 2 + 1] = True
+    return MapRaster(layers, CLASSES, frame)
+
+
+def _localize(window, pose, config=None):
+    loc = Localizer(resolve("fast", config or {})[1])
+    q = render_query(window, pose)
+    return loc, loc.localize(SensorInput({}, {}, query=q), window, SearchGrid(WINDOW, 10))
+
+
+def test_straight_road_gets_low_p_2m_and_an_along_road_hypothesis():
+    window = _straight_road_window()
+    pose = Pose2D(262.0, 250.0, 0.0)
+    _, r = _localize(window, pose)
+    assert r.pose is not None
+    assert r.p_2m < 0.3
+    along = [h for h in r.hypotheses
+             if abs(math.sin(h.pose.yaw - r.pose.yaw)) < 0.2 and abs(h.pose.y - r.pose.y) < 2.0
+             and abs(h.pose.x - r.pose.x) > 2.0]
+    assert along, r.hypotheses
+    assert r.p_2m + sum(h.p_2m for h in r.hypotheses) <= 1.0 + 1e-3
+
+
+@pytest.fixture(scope="module")
+def junction():
+    from bevclassic.synth import make_town, sample_drive_pose
+
+    town = make_town(41, size_m=600.0)
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        p = sample_drive_pose(town, rng, margin_m=80.0)
+        q = render_query(town.map, p)
+        frac = q.layers.reshape(len(q.classes), -1).mean(axis=1)
+        if frac[q.classes.index("drivable_area")] > 0.12 and frac[q.classes.index("ped_crossing")] > 0.002:
+            break
+    x0 = min(max(round((p.x + 60.0 - 250.0) * 2) / 2, town.bounds[0]), town.bounds[2] - 500.0)
+    y0 = min(max(round((p.y - 80.0 - 250.0) * 2) / 2, town.bounds[1]), town.bounds[3] - 500.0)
+    win = (x0, y0, x0 + 500.0, y0 + 500.0)
+    return p, town.map.crop(win), SearchGrid(win, 10)
+
+
+def test_unique_junction_gets_high_p_2m(junction):
+    pose, window, grid = junction
+    loc = Localizer(resolve("fast")[1])
+    r = loc.localize(SensorInput({}, {}, query=render_query(window, pose)), window, grid)
+    assert r.ok and r.pose.distance(pose) < 1.0
+    assert r.p_2m >= 0.9
+    assert 0.0 <= r.p_2m <= 1.0 and all(0.0 <= h.p_2m <= 1.0 for h in r.hypotheses)
+    assert "integrity" in r.timings
+
+
+# -- bad input ------------------------------------------------------------------------------
+def test_empty_query_is_declined_with_p_2m_zero():
+    window = _straight_road_window()
+    q = render_query(window, Pose2D(250.0, 250.0, 0.0))
+    empty = type(q)(np.zeros_like(q.layers), q.classes, q.frame, np.zeros(q.frame.shape, bool))
+    loc = Localizer(resolve("fast")[1])
+    r = loc.localize(SensorInput({}, {}, query=empty), window, SearchGrid(WINDOW, 10))
+    assert not r.ok and r.reason and r.p_2m == 0.0 and r.hypotheses == ()
+
+
+class _NaNAligner:
+    """An aligner whose score surface came out NaN (a broken map or kernel)."""
+
+    def align(self, query, window, grid, candidate):
+        surf = np.full((10, 10), np.nan)
+        return Alignment(Pose2D(250.0, 250.0, 0.0), True, "", 0.9, 0, None,
+                         {"level0_best_surface": surf, "level0_best": float("nan"), "level0_second": 0.1})
+
+
+def test_nan_score_surface_is_declined_with_p_2m_zero():
+    window = _straight_road_window()
+    loc = Localizer(resolve("fast")[1])
+    loc.aligner = _NaNAligner()
+    r = loc.localize(SensorInput({}, {}, query=render_query(window, Pose2D(250.0, 250.0, 0.0))),
+                     window, SearchGrid(WINDOW, 10))
+    assert not r.ok and r.pose is None and "NaN" in r.reason and r.p_2m == 0.0
