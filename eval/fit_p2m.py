@@ -188,6 +188,27 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     return model, report
 
 
+def ablation(tables, fam: str) -> None:
+    """Out-of-fold ECE / Brier / coverage and precision at 0.9: all features vs the level-0 ratio."""
+    X = np.array([r for t in tables for r in t["rows"]], float)
+    y = (np.array([e for t in tables for e in t["errors_m"]]) <= 2.0).astype(float)
+    groups = [t["set"] for t in tables for _ in t["rows"]]
+    for name, cols in (("all", list(range(len(integrity.FEATURES)))),
+                       ("level-0 ratio only", [integrity.FEATURES.index("level0_margin")])):
+        feats = [integrity.FEATURES[i] for i in cols]
+        ug = sorted(set(groups))
+        fold_of = {g: i % FOLDS for i, g in enumerate(ug)}
+        folds = (np.array([fold_of[g] for g in groups]) + np.arange(len(y))) % FOLDS
+        p = np.zeros(len(y))
+        for f in range(FOLDS):
+            tr, te = folds != f, folds == f
+            p[te] = integrity.fit_model(X[tr][:, cols], y[tr], features=feats, l2=0.03).predict(X[te][:, cols])
+        sel = p >= 0.9
+        prec = f"{100 * y[sel].mean():.1f} %" if sel.any() else "-"
+        print(f"| {fam} | {name} | {calibration_error(p, y):.3f} | {np.mean((p - y) ** 2):.3f} | "
+              f"{100 * sel.mean():.0f} % | {prec} |", flush=True)
+
+
 def _code_hash() -> str:
     """Hash of the package's Python sources: a cached feature table is reused only for
     exactly the code that computed it (a changed fine stage recomputes everything)."""
@@ -231,6 +252,8 @@ def main(argv=None) -> int:
                     help="reuse cached feature tables even if the code changed (development only: a "
                     "table fitted so records the commit but may not match it)")
     ap.add_argument("--out", default=str(integrity.CALIBRATION_DIR))
+    ap.add_argument("--ablation", action="store_true",
+                    help="print out-of-fold metrics of all features vs the level-0 ratio alone; no fit")
     ap.add_argument("--only", nargs="+", default=None, metavar="SET",
                     help="only compute (and cache) the feature tables of these sets, in this order; no fit")
     args = ap.parse_args(argv)
@@ -264,6 +287,9 @@ def main(argv=None) -> int:
                 "sets": [dict(zip(("name", "kind", "level", "seed", "samples", "frames"), s)) for s in SETS[fam]],
                 "n": int(len(y)), "positives": int(y.sum()),
                 "label": "best pose within 2 m of the truth"}
+        if args.ablation:
+            ablation(tables, fam)
+            continue
         model, rep = select_and_fit(X, y, groups, meta)
         out = Path(args.out) / f"{fam}.json"
         out.parent.mkdir(parents=True, exist_ok=True)

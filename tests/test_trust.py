@@ -167,3 +167,36 @@ def test_nan_score_surface_is_declined_with_p_2m_zero():
     r = loc.localize(SensorInput({}, {}, query=render_query(window, Pose2D(250.0, 250.0, 0.0))),
                      window, SearchGrid(WINDOW, 10))
     assert not r.ok and r.pose is None and "NaN" in r.reason and r.p_2m == 0.0
+
+
+def test_lidar_like_straight_road_is_not_a_confident_single_pose():
+    """A range-limited (lidar-like) view of one straight road, scored with the lidar table."""
+    window = _straight_road_window()
+    pose = Pose2D(262.0, 250.0, 0.0)
+    q = render_query(window, pose)
+    rr, cc = np.mgrid[:q.frame.shape[0], :q.frame.shape[1]]
+    centre = (q.frame.shape[0] - 1) / 2
+    seen = np.hypot(rr - centre, cc - centre) * q.frame.resolution <= 35.0
+    q = type(q)(q.layers * seen[None], q.classes, q.frame, seen)
+    cfg = resolve("fast", {"calibration": str(integrity.CALIBRATION_DIR / "lidar.json")})[1]
+    r = Localizer(cfg).localize(SensorInput({}, {}, query=q), window, SearchGrid(WINDOW, 10))
+    assert r.pose is not None and r.p_2m < 0.5
+    assert any(abs(h.pose.y - r.pose.y) < 2.0 and abs(h.pose.x - r.pose.x) > 2.0 for h in r.hypotheses)
+
+
+def test_localize_prints_accept_or_reject_at_the_preset_threshold(tmp_path, capsys):
+    from bevclassic.cli import main
+    from test_pipeline import make_planted_dataset
+
+    ds = tmp_path / "ds"
+    make_planted_dataset(ds, n=2, seed=11)
+    planted = ["--set", "retriever.name=test-planted", "--set", "aligner.name=test-planted"]
+    for threshold, word in ((0.0, "ACCEPT"), (1.0, "REJECT")):
+        out = tmp_path / f"b{threshold}"
+        assert main(["localize", str(ds), "--id", "s000", "--out", str(out), *planted,
+                     "--set", f"accept_p_2m={threshold}"]) == 0
+        printed = capsys.readouterr().out
+        b = json.loads((out / "bundle.json").read_text())
+        assert 0.0 <= b["p_2m"] < 1.0 and b["accept"] is (word == "ACCEPT")
+        assert f"  {word}    p_2m {b['p_2m']:.3f}" in printed and "best hypothesis" in printed
+        assert isinstance(b["hypotheses"], list) and (out / "composite.png").is_file()
