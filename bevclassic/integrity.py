@@ -30,8 +30,8 @@ p_2m as uncalibrated.
 
 Runners-up become :class:`~bevclassic.dataset.Hypothesis` entries, each scored by
 the same model on its own evidence (the answer is then its rival); the poses are
-mutually exclusive, so when the answer's and the hypotheses' p_2m sum above 1 they
-are all scaled down to sum to 1 (:func:`_coherent`).
+mutually exclusive, so a tie caps the answer at 1 / (1 + ties) and the hypotheses
+share what the answer leaves (:func:`_coherent`).
 """
 from __future__ import annotations
 
@@ -76,12 +76,15 @@ RIVAL_DEG = 20.0
 #: hypotheses whose score is more than this below the answer's are not listed
 HYPOTHESIS_GAP = 0.08
 MAX_HYPOTHESES = 4
+#: a runner-up this close to the answer's score is a tie: the evidence cannot tell them apart
+TIE_GAP = 0.01
+SUM_TOLERANCE = 0.05
 
 
 # -- evidence ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Evidence:
-    """Features of the answer, and of each runner-up (pose, source, features)."""
+    """Features of the answer, and of each runner-up (pose, source, features, score gap to the answer)."""
 
     features: dict
     hypotheses: tuple = ()
@@ -278,14 +281,14 @@ def evidence(result, window) -> Evidence:
         if not (math.isfinite(score) and feats["local_peak"] - score <= HYPOTHESIS_GAP):
             continue
         f = dict(feats, **{gap_key: score - feats["local_peak"], "local_peak": score})
-        hyps.append((p, src, f))
+        hyps.append((p, src, f, score - feats["local_peak"]))
     if "final_score" in fine:
         for p, score, src in rivals:
             if fine["final_score"] - score > HYPOTHESIS_GAP:
                 continue
             gap = score - fine["final_score"]
             f = dict(feats, rival_gap=gap, final_score=score, local_peak=feats["local_peak"] + gap)
-            hyps.append((p, src, f))
+            hyps.append((p, src, f, gap))
     return Evidence(feats, tuple(hyps), "")
 
 
@@ -451,25 +454,31 @@ def load_model(config) -> P2MModel | None:
     return _load(str(path))
 
 
-def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float]]) -> tuple[float, list]:
-    """(p of the answer, hypotheses): far-apart poses only, best first, at most MAX_HYPOTHESES.
+def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float, float]]
+              ) -> tuple[float, list]:
+    """(p of the answer, hypotheses) from (pose, model p, score gap to the answer) runners-up.
 
-    The poses are mutually exclusive (more than 2 m apart), so their probabilities cannot
-    sum above 1: when the model's values do (two poses, each as good as the other), all of
-    them are scaled down together. A tie with k rivals leaves the answer about 1 / (k + 1).
+    Far-apart poses only (more than 2 m or 20 deg from the answer and from each other), best
+    first, at most MAX_HYPOTHESES. They are mutually exclusive, so: a runner-up that ties the
+    answer (score within TIE_GAP) leaves the answer at most 1 / (1 + ties); no hypothesis is
+    more probable than the answer; and the hypotheses share what the answer leaves, so the
+    set sums to at most 1 + SUM_TOLERANCE.
     """
     from .dataset import Hypothesis
 
-    kept: list[tuple[Pose2D, float]] = []
-    for pose, p in sorted(hyps, key=lambda h: -h[1]):
+    kept: list[tuple[Pose2D, float, float]] = []
+    for pose, p, gap in sorted(hyps, key=lambda h: -h[1]):
         if len(kept) >= MAX_HYPOTHESES:
             break
-        if not _differs(pose, answer) or any(not _differs(pose, k) for k, _ in kept):
+        if not _differs(pose, answer) or any(not _differs(pose, k[0]) for k in kept):
             continue
-        kept.append((pose, p))
-    total = p_answer + sum(p for _, p in kept)
-    f = 1.0 / total if total > 1.0 else 1.0
-    return p_answer * f, [Hypothesis(pose, round(float(p * f), 4)) for pose, p in kept]
+        kept.append((pose, p, gap))
+    ties = sum(1 for _, _, gap in kept if gap >= -TIE_GAP)
+    p_answer = min(p_answer, 1.0 / (1 + ties))
+    ps = [min(p, p_answer) for _, p, _ in kept]
+    room = max(0.0, 1.0 + SUM_TOLERANCE - p_answer)
+    f = min(1.0, room / sum(ps)) if sum(ps) > 0 else 1.0
+    return p_answer, [Hypothesis(pose, round(float(p * f), 4)) for (pose, _, _), p in zip(kept, ps)]
 
 
 def assess(result, window, config):
@@ -488,5 +497,5 @@ def assess(result, window, config):
     if not ev.features:
         return replace(result, p_2m=0.0, hypotheses=())
     pose = best_pose(result)
-    p, hyps = _coherent(pose, model.p(ev.features), [(h, model.p(f)) for h, _src, f in ev.hypotheses])
+    p, hyps = _coherent(pose, model.p(ev.features), [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
     return replace(result, p_2m=p, hypotheses=tuple(hyps))

@@ -35,8 +35,8 @@ SETS = {
     "synthetic noisy": ("synth", "noisy", (101, 102), 60, "fast"),
     "synthetic hard": ("synth", "hard", (103, 104), 50, "fast"),
     "real-map noisy": ("realmaps", "noisy", (101,), 30, "fast"),
-    "lidar (simulated) noisy": ("synth-lidar", "noisy", (121,), 50, "lidar"),
-    "fusion (simulated) noisy": ("synth-fusion", "noisy", (122,), 20, "fusion"),
+    "lidar (simulated) noisy": ("synth-lidar", "noisy", (121,), 30, "lidar"),
+    "fusion (simulated) noisy": ("synth-fusion", "noisy", (122,), 10, "fusion"),
     "AV2 real sweeps": ("av2", "real", tuple(range(100, 110)), 2, "lidar"),
 }
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")

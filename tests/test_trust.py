@@ -110,7 +110,7 @@ def test_straight_road_gets_low_p_2m_and_an_along_road_hypothesis():
              if abs(math.sin(h.pose.yaw - r.pose.yaw)) < 0.2 and abs(h.pose.y - r.pose.y) < 2.0
              and abs(h.pose.x - r.pose.x) > 2.0]
     assert along, r.hypotheses
-    assert r.p_2m + sum(h.p_2m for h in r.hypotheses) <= 1.0 + 1e-3
+    assert r.p_2m + sum(h.p_2m for h in r.hypotheses) <= 1.0 + integrity.SUM_TOLERANCE + 1e-3
 
 
 @pytest.fixture(scope="module")
