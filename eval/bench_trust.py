@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO / "eval"))
 
 #: name -> (kind, level, seeds, samples per seed, preset)
 SETS = {
-    "synthetic noisy": ("synth", "noisy", (101, 102), 60, "fast"),
+    "synthetic noisy": ("synth", "noisy", (102, 105), 60, "fast"),
     "synthetic hard": ("synth", "hard", (103, 104), 50, "fast"),
     "real-map noisy": ("realmaps", "noisy", (101,), 30, "fast"),
     "lidar (simulated) noisy": ("synth-lidar", "noisy", (121,), 30, "lidar"),
@@ -117,7 +117,7 @@ def cost(data: Path, work: Path, n: int = 30) -> dict:
     from bevclassic.localizer import Localizer, LocalizerConfig
     from bevclassic.presets import resolve
 
-    d = datasets("synth", "noisy", (101,), SETS["synthetic noisy"][3], data, work)[0]
+    d = datasets("synth", "noisy", (102,), SETS["synthetic noisy"][3], data, work)[0]
     ds = Dataset(d)
     _, cfg = resolve("fast", {"calibration": "none"})
     loc = Localizer(cfg)
@@ -140,17 +140,11 @@ def _pct(v):
     return "-" if v is None else f"{100 * v:.1f}"
 
 
-def _default_data() -> str:
-    """``../shared/data`` beside the checkout, or two levels up (a worktree under ``wt/``)."""
-    for base in (REPO.parent, REPO.parent.parent):
-        if (base / "shared" / "data").is_dir():
-            return str(base / "shared" / "data")
-    return str(REPO.parent / "shared" / "data")
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or _default_data(),
+    from fit_p2m import default_data
+
+    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or default_data(),
                     help="real data folder (default: BEVCLASSIC_DATA, else ../shared/data or ../../shared/data)")
     ap.add_argument("--work", default=str(REPO / "runs" / "trust"))
     ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
@@ -194,7 +188,7 @@ def main(argv=None) -> int:
             + f" | {r['mean_hypotheses']:.2f} |")
     lines += ["", "## Cost", ""]
     if c is not None:
-        lines += [f"CPU (time.process_time, one process, first {c['n']} samples of synthetic noisy seed 101): the "
+        lines += [f"CPU (time.process_time, one process, first {c['n']} samples of synthetic noisy seed 102): the "
               f"query without p_2m {c['query_ms']:.0f} ms, p_2m (features, local surface, model, hypotheses) "
               f"{c['p2m_ms']:.1f} ms = {100 * c['ratio']:.1f} % of it.", ""]
     lines += ["Per-set CPU ms per query (whole query, from predictions' cpu_s) and the integrity stage's wall ms:", "",

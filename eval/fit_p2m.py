@@ -232,7 +232,7 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def _default_data() -> str:
+def default_data() -> str:
     """``../shared/data`` beside the checkout, or two levels up (a worktree under ``wt/``)."""
     for base in (REPO.parent, REPO.parent.parent):
         if (base / "shared" / "data").is_dir():
@@ -243,7 +243,7 @@ def _default_data() -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--family", nargs="+", default=["fast", "lidar"], choices=sorted(SETS))
-    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or _default_data(),
+    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or default_data(),
                     help="real data folder (default: BEVCLASSIC_DATA, else ../shared/data or ../../shared/data)")
     ap.add_argument("--work", default=str(REPO / "runs" / "p2m"))
     ap.add_argument("--workers", type=int, default=1, help="processes (one set each); default 1")
@@ -283,7 +283,11 @@ def main(argv=None) -> int:
         y = (err <= 2.0).astype(float)
         groups = [t["set"] for t in tables for _ in t["rows"]]
         cmd = "PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family " + " ".join(args.family)
-        meta = {"family": fam, "reused_stale_features": bool(args.reuse_features), "preset": PRESET[fam], "command": cmd, "commit": _git_commit(),
+        code = _code_hash()
+        meta = {"family": fam, "preset": PRESET[fam], "command": cmd, "commit": _git_commit(),
+                "invocation": " ".join(["eval/fit_p2m.py", *(argv if argv is not None else sys.argv[1:])]),
+                # feature tables computed by other code than this commit's (only with --reuse-features)
+                "feature_tables_from_other_code": [t["set"] for t in tables if t.get("code") != code],
                 "sets": [dict(zip(("name", "kind", "level", "seed", "samples", "frames"), s)) for s in SETS[fam]],
                 "n": int(len(y)), "positives": int(y.sum()),
                 "label": "best pose within 2 m of the truth"}
