@@ -155,10 +155,10 @@ def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | No
         box(grid.cell_of(truth.xy), GREEN, 5, 1)
         _arrow(img, frame, truth, GREEN, 20.0, scale)
     if result.query is not None:
-        for h in result.hypotheses:
+        for i, h in enumerate(result.hypotheses):
             _footprint(img, frame, h.pose, result.query.frame, ORANGE, scale)
             _arrow(img, frame, h.pose, ORANGE, 20.0, scale)
-            _text_at(img, frame, h.pose, f"p={h.p_2m:.2f}", ORANGE, scale)
+            _text_at(img, frame, h.pose, f"H{i + 1} p={h.p_2m:.2f}", ORANGE, scale, row=i + 1)
     shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
     if shown is not None and result.query is not None:
         _footprint(img, frame, shown, result.query.frame, RED, scale)
@@ -167,12 +167,13 @@ def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | No
     return img
 
 
-def _text_at(img, frame, pose: Pose2D, text: str, color, scale: float) -> None:
+def _text_at(img, frame, pose: Pose2D, text: str, color, scale: float, row: int = 0) -> None:
+    """``text`` beside ``pose``; ``row`` moves it down a line (labels of nearby poses)."""
     import cv2
 
     u, v = frame.to_pixel(pose.xy) * scale
-    cv2.putText(img, text, (int(round(u)) + 6, int(round(v)) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1,
-                cv2.LINE_AA)
+    cv2.putText(img, text, (int(round(u)) + 6, int(round(v)) - 6 + 14 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                color, 1, cv2.LINE_AA)
 
 
 def _overlay(window, result: LocalizationResult, truth: Pose2D | None, half_m: float = 75.0) -> np.ndarray | None:

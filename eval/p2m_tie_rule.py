@@ -1,0 +1,64 @@
+"""Tuning-seed check of the hypothesis tie rule (eval/results/p2m_notes.md).
+
+    PYTHONPATH=. .venv/bin/python eval/p2m_tie_rule.py
+
+Localizes tuning sets of eval/fit_p2m.py (seeds < 100; datasets cached under runs/p2m) and
+scores the answer's p_2m under three rules: the model alone, a cap of 1 / (1 + ties) counting
+only ties on the local surface (slide, flip), and the cap counting every tie (the default).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "eval"))
+
+from bevclassic import integrity  # noqa: E402
+from fit_p2m import SETS, build, calibration_error, default_data  # noqa: E402
+
+NAMES = ("synth_noisy_s12", "synth_hard_s14", "holland_noisy_s1")
+
+
+def main() -> int:
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    model = integrity._load(str(integrity.CALIBRATION_DIR / "fast.json"))
+    loc = Localizer(resolve("fast", {"calibration": "none"})[1])
+    out = {"model alone": [], "local ties": [], "all ties": []}
+    hits = []
+    for spec in SETS["fast"]:
+        if spec[0] not in NAMES:
+            continue
+        ds = Dataset(build(spec, Path(default_data()), REPO / "runs" / "p2m"))
+        for s in ds.samples:
+            r = loc.localize_sample(ds, s)
+            ev = integrity.evidence(r, ds.load_window(s)[0])
+            pose = integrity.best_pose(r)
+            if not ev.features:
+                continue
+            p = model.p(ev.features)
+            local = sum(1 for h in ev.hypotheses if h[1] in ("slide", "flip") and h[3] >= -integrity.TIE_GAP)
+            pa, _ = integrity._coherent(pose, p, [(h[0], model.p(h[2]), h[3]) for h in ev.hypotheses])
+            out["model alone"].append(p)
+            out["local ties"].append(min(p, 1.0 / (1 + local)))
+            out["all ties"].append(pa)
+            hits.append(float(pose.distance(s.pose) <= 2.0))
+    y = np.array(hits)
+    print(f"{len(y)} poses of {', '.join(NAMES)}, {y.mean():.3f} within 2 m")
+    print("| rule | ECE | Brier | coverage at 0.9 | precision at 0.9 |\n|---|---|---|---|---|")
+    for k, v in out.items():
+        p = np.array(v)
+        sel = p >= 0.9
+        print(f"| {k} | {calibration_error(p, y):.3f} | {np.mean((p - y) ** 2):.3f} | {100 * sel.mean():.0f} % | "
+              f"{(100 * y[sel].mean()) if sel.any() else float('nan'):.1f} % |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
