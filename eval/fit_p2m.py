@@ -278,8 +278,8 @@ def main(argv=None) -> int:
                 tables = pool.map(_collect, jobs, chunksize=1)
         else:
             tables = [_collect(j) for j in jobs]
-        X = np.array([r for t in tables for r in t["rows"]], float)
-        err = np.array([e for t in tables for e in t["errors_m"]], float)
+        X = np.array([r for t in tables for r in t["rows"]], float).round(6)
+        err = np.array([e for t in tables for e in t["errors_m"]], float).round(3)
         y = (err <= 2.0).astype(float)
         groups = [t["set"] for t in tables for _ in t["rows"]]
         cmd = "PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family " + " ".join(args.family)
@@ -298,6 +298,10 @@ def main(argv=None) -> int:
         out = Path(args.out) / f"{fam}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(model.to_dict(), indent=1) + "\n", encoding="utf-8")
+        # the fitted rows beside the table: tests/test_trust.py refits them and must get the table
+        (Path(args.out) / f"{fam}_features.json").write_text(json.dumps(
+            {"features": list(integrity.FEATURES), "groups": groups, "rows": X.round(6).tolist(),
+             "errors_m": err.round(3).tolist()}, separators=(",", ":")) + "\n", encoding="utf-8")
         coefs = ", ".join(f"{k} {c:+.2f}" for k, c in zip(model.features, model.coef))
         print(f"{fam}: n={len(y)} within 2 m {y.mean():.3f}; l2={rep['l2']}; out-of-fold ECE logistic "
               f"{rep['cv_logistic']['ece']:.3f} / +isotonic {rep['cv_isotonic']['ece']:.3f} -> "
