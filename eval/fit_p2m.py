@@ -225,7 +225,7 @@ def _git_commit() -> str:
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "bevclassic"], cwd=REPO,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "bevclassic", ":!bevclassic/calibration"], cwd=REPO,
                                capture_output=True, text=True, check=True).stdout.strip()
         return sha + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
