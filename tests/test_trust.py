@@ -68,6 +68,26 @@ def test_table_records_a_fit_that_reproduces():
     assert abs(p.mean() - y.mean()) < 0.01
 
 
+@pytest.mark.parametrize("family", ["fast", "lidar"])
+def test_committed_table_is_the_fit_of_its_committed_rows(family):
+    """eval/fit_p2m.py's model selection on the rows written beside the table gives the table."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "fit_p2m", Path(__file__).resolve().parents[1] / "eval" / "fit_p2m.py")
+    fit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fit)
+    rows = json.loads((integrity.CALIBRATION_DIR / f"{family}_features.json").read_text())
+    X, err = np.array(rows["rows"]), np.array(rows["errors_m"])
+    committed = _model(family)
+    refit, report = fit.select_and_fit(X, (err <= 2.0).astype(float), rows["groups"], {})
+    assert report["l2"] == committed.meta["cv"]["l2"] and report["isotonic"] is committed.meta["cv"]["isotonic"]
+    np.testing.assert_allclose(refit.coef, committed.coef, atol=1e-9)
+    np.testing.assert_allclose(refit.predict(X), committed.predict(X), atol=1e-9)
+    assert committed.meta["n"] == len(X)
+
+
 def test_malformed_table_is_a_config_error(tmp_path):
     bad = tmp_path / "t.json"
     bad.write_text('{"features": ["nope"], "mean": [0], "scale": [1], "coef": [1], "intercept": 0}')
