@@ -167,7 +167,7 @@ class LocalizationResult:
         Index into ``aligned`` of the winner.
     timings : dict of str -> float
         Wall seconds of ``segment``, ``fuse``, ``prepare`` (0 when the window index was
-        reused), ``retrieve``, ``align`` and ``total``.
+        reused), ``retrieve``, ``align``, ``integrity`` (p_2m and hypotheses) and ``total``.
     query : BEVRaster or None
         The (fused) query that was localized, for pictures.
     frames_used : int
