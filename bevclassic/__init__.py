@@ -25,7 +25,7 @@ _LAZY = {
     "Localizer": ("localizer", "Localizer"),
     "LocalizationResult": ("localizer", "LocalizationResult"),
     "Dataset": ("dataset", "Dataset"),
-    "evaluate": ("evaluate", "evaluate"),
+    "evaluate": ("evaluation", "evaluate"),
     "preset": ("presets", "preset"),
     "localize": ("api", "localize"),
     "as_map": ("api", "as_map"),

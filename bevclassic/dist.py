@@ -3,7 +3,7 @@
 The samples run as tasks on an existing cluster (``dask scheduler`` + ``dask worker``,
 dask-jobqueue on SLURM, Kubernetes); this process (the client) is the only writer of
 predictions.jsonl, so resume, torn-line repair and "no sample lost" work as in a local
-run (:func:`bevclassic.evaluate.evaluate` does all of that; this module only replaces
+run (:func:`bevclassic.evaluation.evaluate` does all of that; this module only replaces
 its local loop).
 
 * A task is a short run of consecutive samples (the local pool's chunks: ordered by map
@@ -51,7 +51,7 @@ def _state(root: str, cfg_json: str) -> dict:
     key = (threading.get_ident(), root, cfg_json)
     state = _CACHE.get(key)
     if state is None:
-        from .evaluate import _open_state
+        from .evaluation import _open_state
 
         state = _open_state(root, json.loads(cfg_json))
         with _CACHE_LOCK:
@@ -63,7 +63,7 @@ def _state(root: str, cfg_json: str) -> dict:
 
 def localize_chunk_task(root: str, cfg_json: str, ids: Sequence[str]) -> list:
     """The task a worker runs: localize ``ids`` with the cached state (Predictions)."""
-    from .evaluate import _localize_one
+    from .evaluation import _localize_one
 
     state = _state(root, cfg_json)
     return [_localize_one(i, state) for i in ids]
@@ -86,7 +86,7 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
     """Localize ``ids`` on the cluster at ``address``, writing each prediction with
     ``writer`` (a :class:`~bevclassic.dataset.PredictionWriter`) as its task finishes."""
     distributed = require_distributed()
-    from .evaluate import chunk_ids
+    from .evaluation import chunk_ids
 
     try:
         client = distributed.Client(address, timeout=f"{connect_timeout_s}s", set_as_default=False)

@@ -274,7 +274,7 @@ def _build(name: str, level: str, data: Path, work: Path, samples: int, frames: 
 
 
 def localize(args, data: Path) -> int:
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
     from bevclassic.presets import resolve
 
     work = Path(args.work)

@@ -13,7 +13,7 @@ Held-out sets (seeds >= 100; eval/fit_p2m.py fits on seeds < 100 only):
 * the real Argoverse 2 sweeps (``bevclassic.builders.build_av2``; every sweep in windows
   placed by seeds 100..), preset ``lidar``.
 
-Every run goes through :func:`bevclassic.evaluate.evaluate`, so the numbers are the ones
+Every run goes through :func:`bevclassic.evaluation.evaluate`, so the numbers are the ones
 ``bevclassic eval`` writes (``metrics.json["splits"]["overall"]["integrity"]``).
 Datasets and runs live under ``runs/trust`` (``--work``).
 """
@@ -80,7 +80,7 @@ def datasets(kind: str, level: str, seeds, samples: int, data: Path, work: Path)
 def run_set(name: str, spec, data: Path, work: Path) -> dict:
     """Evaluate every dataset of a set; pooled sample scores and integrity metrics."""
     from bevclassic.dataset import Dataset, read_predictions
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
     from bevclassic.metrics import integrity, score_sample
     from bevclassic.presets import resolve
 

@@ -91,7 +91,7 @@ def _add_wall(out: Path, wall: float, new: int) -> float:
 
 def run_pipeline(work: Path, *, samples: int, seed: int, workers: int, preset: str) -> Path:
     from bevclassic.config import parse_overrides
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
     from bevclassic.presets import resolve
     from bevclassic.report import compare_table, load_run
 
@@ -149,7 +149,7 @@ def run_pipeline(work: Path, *, samples: int, seed: int, workers: int, preset: s
 
 
 def run_throughput(work: Path, *, samples: int, seed: int, workers: int, preset: str) -> Path:
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
     from bevclassic.presets import resolve
 
     t0 = time.perf_counter()

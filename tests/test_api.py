@@ -43,7 +43,10 @@ def test_api_names_and_default_preset():
     assert bc.Localizer().config == LocalizerConfig.from_mapping(preset(DEFAULT_PRESET))
     assert bc.Localizer({}).config == LocalizerConfig()  # an explicit empty config keeps the plain defaults
     assert bc.preset("accurate")["aligner"]["name"] == "ecc"
-    assert callable(bc.evaluate) and bc.Dataset.__name__ == "Dataset"
+    import bevclassic.evaluation  # noqa: F401  (the runner module must not shadow bc.evaluate)
+
+    assert callable(bc.evaluate) and bc.evaluate.__module__ == "bevclassic.evaluation"
+    assert bc.Dataset.__name__ == "Dataset"
     with pytest.raises(AttributeError):
         bc.no_such_name  # noqa: B018
 
@@ -69,3 +72,14 @@ def test_import_stays_cheap():
             "if m in sys.modules]; print(heavy); sys.exit(bool(heavy))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_evaluate_without_config_runs_the_default_preset(tmp_path):
+    import bevclassic as bc
+    from bevclassic.presets import DEFAULT_PRESET
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "ds", seed=5, samples=2, level="clean", town_size_m=600.0)
+    run = bc.evaluate(tmp_path / "ds", tmp_path / "run", plots=False)
+    assert run.new == 2 and run.metrics["preset"] == DEFAULT_PRESET
+    assert run.metrics["splits"]["overall"]["recall_m"]["2"] == 1.0

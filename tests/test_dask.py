@@ -71,7 +71,7 @@ def cluster(tmp_path_factory):
 @pytest.fixture(scope="module")
 def town(tmp_path_factory):
     """A 6-sample synthetic town and its one-process run (the reference)."""
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
     from bevclassic.presets import resolve
     from bevclassic.synth import write_dataset
 
@@ -108,7 +108,7 @@ def test_dask_run_equals_one_process_run(cluster, town, tmp_path):
 def test_a_worker_dying_mid_run_loses_no_sample(cluster, town, tmp_path):
     from distributed import Client
 
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
 
     ds, cfg, ref = town
     out = tmp_path / "run"

@@ -164,7 +164,7 @@ def test_open3d_missing_names_the_lidar_extra(tmp_path, monkeypatch):
 
 def test_default_imports_do_not_load_open3d():
     # the default preset and the lidar preset build their localizers without open3d
-    code = ("import sys, bevclassic, bevclassic.dataset, bevclassic.evaluate, bevclassic.lidar\n"
+    code = ("import sys, bevclassic, bevclassic.dataset, bevclassic.evaluation, bevclassic.lidar\n"
             "from bevclassic.localizer import Localizer\n"
             "from bevclassic.presets import DEFAULT_PRESET, resolve\n"
             "for name in (DEFAULT_PRESET, 'lidar'):\n"

@@ -70,7 +70,7 @@ def independent_scores(dataset: Path, predictions: Path) -> dict:
 
 
 def test_metrics_json_matches_an_independent_scorer(tmp_path):
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
 
     ds = tmp_path / "ds"
     make_planted_dataset(ds, n=24, seed=7)
@@ -94,7 +94,7 @@ def test_metrics_json_matches_an_independent_scorer(tmp_path):
 
 
 def test_rescoring_from_files_gives_metrics_json(tmp_path):
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
     from bevclassic.metrics import score_files
 
     ds = tmp_path / "ds"
@@ -204,7 +204,7 @@ def test_run_report_and_plots_show_integrity_and_hypotheses(tmp_path):
     """A run whose predictions carry p_2m and hypotheses gets the integrity section, the three
     integrity plots and the eval-compare columns; the same run without p_2m gets none of them."""
     from bevclassic.dataset import Dataset, Hypothesis, Prediction
-    from bevclassic.evaluate import finish_run
+    from bevclassic.evaluation import finish_run
     from bevclassic.geometry import Pose2D
     from bevclassic.report import compare_table, load_run
 

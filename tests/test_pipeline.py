@@ -153,7 +153,7 @@ def planted(tmp_path):
 
 # --- tests ------------------------------------------------------------------------------
 def test_eval_writes_every_sample_and_failures_as_ok_false(planted, tmp_path):
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
 
     ds, plans = planted
     run = evaluate(ds, tmp_path / "run", TEST_CONFIG, label="test", plots=False)
@@ -170,7 +170,7 @@ def test_eval_writes_every_sample_and_failures_as_ok_false(planted, tmp_path):
 
 
 def test_resume_loses_nothing_and_duplicates_nothing(planted, tmp_path):
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
 
     ds, _ = planted
     out = tmp_path / "run"
@@ -206,7 +206,7 @@ def digest_of_sample(root: Path, sid: str) -> str:
 
 
 def test_resume_with_another_config_refuses(planted, tmp_path):
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
 
     ds, _ = planted
     evaluate(ds, tmp_path / "run", TEST_CONFIG, limit=2, plots=False)

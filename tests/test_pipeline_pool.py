@@ -18,7 +18,7 @@ def test_default_stages_are_registered():
 
 
 def test_pool_matches_one_process_and_resumes(tmp_path):
-    from bevclassic.evaluate import evaluate
+    from bevclassic.evaluation import evaluate
     from bevclassic.presets import resolve
     from bevclassic.synth import write_dataset
 

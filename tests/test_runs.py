@@ -63,7 +63,7 @@ def test_resume_retries_errors_not_declines(planted, tmp_path, capsys):
 
 def test_retry_rewrite_is_atomic(planted, tmp_path, monkeypatch):
     """A kill during the rewrite leaves the old file (every finished line), no temp file."""
-    from bevclassic import _io, evaluate as E
+    from bevclassic import _io, evaluation as E
 
     out = tmp_path / "run"
     (planted / "queries" / "s002.png").unlink()

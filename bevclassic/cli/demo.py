@@ -45,7 +45,7 @@ def run(args) -> int:
     from .._io import check_out_dir
     from ..dataset import Dataset
     from ..debug import write_bundle
-    from ..evaluate import evaluate, run_summary
+    from ..evaluation import evaluate, run_summary
     from ..localizer import Localizer
     from ..presets import resolve
     from .eval import print_table

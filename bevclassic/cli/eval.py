@@ -48,7 +48,7 @@ def run(args) -> int:
     from .._io import check_out_dir
     from ..config import parse_overrides
     from ..errors import ConfigError
-    from ..evaluate import evaluate, run_summary
+    from ..evaluation import evaluate, run_summary
     from ..presets import resolve
 
     check_out_dir(args.out)

@@ -312,7 +312,8 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict) -> dict[str, i
     return counts
 
 
-def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label: str = "custom",
+def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = None, *,
+             label: str | None = None,
              workers: int = 1, limit: int | None = None, plots: bool = True,
              on_result: Callable[[Prediction], None] | None = None,
              on_start: Callable[[int, int], None] | None = None,
@@ -325,8 +326,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
     dataset_dir : path of a format-v1 dataset.
     out : run folder (created; a non-empty folder that is not a run folder is refused).
     config : mapping for :class:`~bevclassic.localizer.LocalizerConfig` (already resolved,
-        e.g. by :func:`bevclassic.presets.resolve`).
-    label : preset name recorded in config.json and the report.
+        e.g. by :func:`bevclassic.presets.resolve`); None = the CLI's default preset.
+    label : preset name recorded in config.json and the report (default: the default
+        preset's name without ``config``, else "custom").
     workers : processes; 1 runs in this process.
     limit : only the first ``limit`` samples of samples.jsonl.
     plots : write the PNG plots (needs matplotlib).
@@ -344,6 +346,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping, *, label
         from .dist import require_distributed
 
         require_distributed()
+    if config is None:
+        from .presets import resolve
+
+        default_label, config = resolve(None)
+        label = label or default_label
+    label = label or "custom"
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
     Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
     if limit is not None and limit < 0:
