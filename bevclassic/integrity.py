@@ -78,6 +78,8 @@ HYPOTHESIS_GAP = 0.08
 MAX_HYPOTHESES = 4
 #: a runner-up this close to the answer's score is a tie: the evidence cannot tell them apart
 TIE_GAP = 0.01
+#: see :func:`slide_cap`
+SLIDE_CAP_M = 8.0
 SUM_TOLERANCE = 0.05
 
 
@@ -454,6 +456,21 @@ def load_model(config) -> P2MModel | None:
     return _load(str(path))
 
 
+def slide_cap(features: dict) -> float:
+    """Upper bound of p_2m from how far the score stays at its peak along the heading.
+
+    ``along_m`` is the rms along-heading spread of the placements scoring within 0.03 of the
+    peak; for a plateau of length L it is L / sqrt(12). A pose on such a plateau is one of
+    about L / 4 m equally good placements (a 2 m radius covers 4 m of it), so it cannot be
+    more probable than ``SLIDE_CAP_M / L``. The fitted tables barely use ``along_m`` (long
+    plateaus are rare on the tuning seeds), so a road the query sees as uniform needs this
+    rule; ``SLIDE_CAP_M`` = 8 is the mildest of 2 / 4 / 6 / 8 that bounds such a road
+    (tests/test_trust.py) and costs the least on the tuning rows (eval/results/p2m_notes.md).
+    """
+    length = 2.0 * math.sqrt(3.0) * max(float(features.get("along_m", 0.0)), 1e-6)
+    return min(1.0, SLIDE_CAP_M / length)
+
+
 def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float, float]]
               ) -> tuple[float, list]:
     """(p of the answer, hypotheses) from (pose, model p, score gap to the answer) runners-up.
@@ -497,5 +514,6 @@ def assess(result, window, config):
     if not ev.features:
         return replace(result, p_2m=0.0, hypotheses=())
     pose = best_pose(result)
-    p, hyps = _coherent(pose, model.p(ev.features), [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
+    p_model = min(model.p(ev.features), slide_cap(ev.features))
+    p, hyps = _coherent(pose, p_model, [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
     return replace(result, p_2m=p, hypotheses=tuple(hyps))
