@@ -35,13 +35,13 @@ def _examples() -> list[tuple[str, str, str, str]]:
     for name, text in _help_texts().items():
         for flag, key, value in EXAMPLE.findall(" ".join(text.split())):  # unwrap argparse's lines
             if key not in PLACEHOLDERS:
-                out.append((f"{name} --help", name, flag, f"{key}={value.rstrip('.,;')}"))
+                out.append((f"{name} --help", name, flag, f"{key}={value.rstrip('.,;)')}"))
     for i, line in enumerate(README.read_text(encoding="utf-8").splitlines(), 1):
         command = re.search(r"bevclassic ([a-z-]+)", line)
         for flag, key, value in EXAMPLE.findall(line):
             if key not in PLACEHOLDERS:
                 out.append((f"README.md:{i}", command.group(1) if command else "eval", flag,
-                            f"{key}={value.rstrip('.,;')}"))
+                            f"{key}={value.rstrip('.,;)')}"))
     return out
 
 
