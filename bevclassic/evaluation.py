@@ -562,6 +562,12 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
     rows += [(f"heading@{k} deg", pct(v)) for k, v in o["heading_recall_deg"].items()]
     med = o["median_error_m"]
     rows.append(("median error", "-" if med is None else f"{med:.2f} m"))
+    it = o.get("integrity")
+    if it:
+        at = it["at"]["0.9"]
+        rows.append(("p_2m ECE", "-" if it["ece"] is None else f"{it['ece']:.3f}"))
+        rows.append(("p_2m >= 0.9", f"{pct(at['coverage'])} covered, {pct(at['precision'])} within 2 m"))
+        rows.append(("sure and wrong", str(it["sure_and_wrong"])))
     t = metrics.get("timing") or {}
     if t.get("mean_cpu_ms") is not None:
         rows.append(("CPU per query", f"{t['mean_cpu_ms']:.0f} ms"))

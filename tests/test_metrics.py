@@ -204,7 +204,7 @@ def test_run_report_and_plots_show_integrity_and_hypotheses(tmp_path):
     """A run whose predictions carry p_2m and hypotheses gets the integrity section, the three
     integrity plots and the eval-compare columns; the same run without p_2m gets none of them."""
     from bevclassic.dataset import Dataset, Hypothesis, Prediction
-    from bevclassic.evaluation import finish_run
+    from bevclassic.evaluation import finish_run, run_summary
     from bevclassic.geometry import Pose2D
     from bevclassic.report import compare_table, load_run
 
@@ -238,9 +238,11 @@ def test_run_report_and_plots_show_integrity_and_hypotheses(tmp_path):
             assert it["sure_and_wrong"] == 2 and it["with_hypotheses"] == 4
             assert it["misses_in_hypotheses"] == 4
             assert "## Integrity (calibrated p_2m)" in report
+            assert dict(run_summary(metrics))["p_2m >= 0.9"] == "50.0% covered, 50.0% within 2 m"
             assert {"reliability.png", "coverage_precision.png", "hypotheses.png"} <= files
         else:
             assert it is None and "Integrity" not in report
+            assert "p_2m ECE" not in dict(run_summary(metrics))
             assert not {"reliability.png", "coverage_precision.png", "hypotheses.png"} & files
     table = compare_table(runs)
     assert "ECE" in table and table.splitlines()[-1].endswith("- | - | - | - |")
