@@ -245,18 +245,25 @@ def _characterize(ds_dir: Path) -> dict:
             "shares": dict(zip(ds.classes, (float(v) for v in c)))}
 
 
+def dataset_ready(out: Path, samples: int) -> bool:
+    """A complete dataset of ``samples`` samples is already at ``out`` (a half-written one is not)."""
+    from bevclassic.dataset import Dataset
+
+    if not (out / "samples.jsonl").is_file():
+        return False
+    try:
+        return len(Dataset(out)) == samples
+    except Exception:  # noqa: BLE001 - half-written: rebuild
+        return False
+
+
 def _build(name: str, level: str, data: Path, work: Path, samples: int, frames: int = 1) -> Path:
     from bevclassic.builders import build_from_map
-    from bevclassic.dataset import Dataset
     from bevclassic.synth import write_dataset
 
     out = work / "data" / (f"{name}_{level}_n{samples}" + (f"_f{frames}" if frames > 1 else ""))
-    if (out / "samples.jsonl").is_file():
-        try:
-            if len(Dataset(out)) == samples:
-                return out
-        except Exception:  # noqa: BLE001 - half-written: rebuild
-            pass
+    if dataset_ready(out, samples):
+        return out
     rel, fmt = MAPS[name]
     if fmt == "synth":
         write_dataset(out, seed=0, samples=samples, level=level, frames=frames, overwrite=True)

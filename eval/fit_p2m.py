@@ -69,18 +69,14 @@ FOLDS = 5
 
 def build(spec, data: Path, work: Path) -> Path:
     """The dataset of one set (built once, cached)."""
-    from bevclassic.dataset import Dataset
+    from bench_realmaps import dataset_ready
 
     name, kind, level, seed, samples, frames = spec
     if seed >= 100:
         raise SystemExit(f"{name}: seed {seed} is a reporting seed; tuning uses seeds < 100")
     out = work / "data" / name
-    if (out / "samples.jsonl").is_file():
-        try:
-            if len(Dataset(out)) == samples:
-                return out
-        except Exception:  # noqa: BLE001 - half-written: rebuild
-            pass
+    if dataset_ready(out, samples):
+        return out
     if kind in ("synth", "synth-lidar"):
         from bevclassic.synth import write_dataset
 
