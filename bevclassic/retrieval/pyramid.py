@@ -388,13 +388,18 @@ class PyramidRetriever:
                              key="window")
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         coarse, _ = _window_slice(map_index.coarse, grid, sc // 2, 0)
+        # the coarse level scores placements of the whole query disc: beyond the window the
+        # map is unknown to it, as in :meth:`prepare` (with the map beyond the edge known, cells
+        # on the window's rim out-scored the true cell: 4 broken / 1 fixed at 2 m on 100 hard
+        # tuning queries, seed 11; eval/results/speed_merged.md)
+        coarse_channels = coarse.channels * (_inside_fraction(coarse.frame, grid.window) >= 0.5)
         fine, _ = _window_slice(map_index.fine, grid, F.template_size(cfg.fine_resolution, cfg.radius_m) // 2,
                                 int(math.ceil(self._fine_reach_m() / cfg.fine_resolution)) + 1)
         final, _ = _window_slice(map_index.final, grid, F.template_size(cfg.final_resolution, cfg.radius_m) // 2,
                                  int(math.ceil(cfg.final_search_m / cfg.final_resolution)) + 1)
         x0, y0, x1, y1 = grid.window
         use_places = 0 <= cfg.place_search_min_km2 <= (x1 - x0) * (y1 - y0) / 1e6
-        return PyramidIndex.build(grid, map_index.channels, coarse.channels, coarse.frame, coarse.pad, fine, final,
+        return PyramidIndex.build(grid, map_index.channels, coarse_channels, coarse.frame, coarse.pad, fine, final,
                                   places=map_index.places.inside(grid.window) if use_places else None)
 
     def _fine_reach_m(self) -> float:
@@ -697,6 +702,19 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
+
+
+def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
+    """(H, W) share of each pixel of ``frame`` that lies inside ``bounds`` (world metres)."""
+    x0, y0, x1, y1 = bounds
+    fx0, fy0, fx1, fy1 = frame.bounds
+    res = frame.resolution
+    h, w = frame.shape
+    lo_x = fx0 + res * np.arange(w)
+    top_y = fy1 - res * np.arange(h)
+    ox = np.clip((np.minimum(lo_x + res, x1) - np.maximum(lo_x, x0)) / res, 0.0, 1.0)
+    oy = np.clip((np.minimum(top_y, y1) - np.maximum(top_y - res, y0)) / res, 0.0, 1.0)
+    return (oy[:, None] * ox[None, :]).astype(np.float32)
 
 
 def _window_slice(level: LocalCanvas, grid: SearchGrid, half: int, extra: int) -> tuple[LocalCanvas, int]:
