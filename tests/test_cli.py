@@ -80,6 +80,11 @@ def test_localize_bundle(dataset, tmp_path, capsys):
     assert len(b["retrieval"]["cell_scores"]) == 10 and b["top1x1"] is True
     for key in ("composite", "query", "window", "overlay", "retrieval.surface"):
         assert (out / b["files"][key]).is_file(), key
+    out_text = capsys.readouterr().out
+    assert ("ACCEPT" if b["accept"] else "REJECT") in out_text and "pose" in out_text
+    assert main(["localize", str(dataset), "--id", "s000", "--out", str(tmp_path / "q"), "-q", *PLANTED_SET]) == 0
+    quiet = capsys.readouterr().out.strip().splitlines()
+    assert len(quiet) == 1 and quiet[0].startswith("s000: ") and "p_2m" in quiet[0]  # one line to grep
     assert main(["localize", str(dataset), "--id", "nope", "--out", str(out), *PLANTED_SET]) == 1
     assert "no sample with id 'nope'" in capsys.readouterr().err
 

@@ -13,6 +13,9 @@ def add_arguments(p):
     p.add_argument("--preset", default=None, help="preset name or JSON config file; default: fast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (repeatable)")
+    from . import add_verbosity
+
+    add_verbosity(p, quiet="print only the ACCEPT/REJECT line", verbose="also every hypothesis and the reason")
 
 
 def run(args) -> int:
@@ -38,8 +41,11 @@ def run(args) -> int:
         return 1
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
-    print(f"{args.sample_id}: {verdict}")
     decision = "ACCEPT" if b["accept"] else "REJECT"
+    if args.quiet:  # one line a script can grep
+        print(f"{args.sample_id}: {decision} p_2m {b['p_2m']:.3f}")
+        return 0
+    print(f"{args.sample_id}: {verdict}")
     print(f"  {decision}    p_2m {b['p_2m']:.3f} (threshold accept_p_2m {b['accept_p_2m']:.2f})")
     if b["pose"]:
         p = b["pose"]
@@ -51,6 +57,10 @@ def run(args) -> int:
               f"p_2m {h['p_2m']:.3f} ({len(b['hypotheses'])} in all)")
     else:
         print("  best hypothesis none")
+    if args.verbose:
+        for i, h in enumerate(b["hypotheses"], 1):
+            print(f"  H{i}        x={h['pose']['x']:.2f} y={h['pose']['y']:.2f} yaw={h['pose']['yaw']:.4f} rad "
+                  f"p_2m {h['p_2m']:.3f}")
     if b["truth"]:
         t = b["truth"]
         print(f"  truth     x={t['x']:.2f} y={t['y']:.2f} yaw={t['yaw']:.4f} rad")
