@@ -151,13 +151,12 @@ def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str
 
 
 def reliability_diagram(path: Path, scores: Sequence[SampleScore]) -> Path | None:
-    from .metrics import ECE_BINS, integrity, reliability_bins
+    from .metrics import ECE_BINS, integrity
 
-    has = [s for s in scores if s.p_2m is not None]
-    if not has:
+    if not any(s.p_2m is not None for s in scores):
         return None
-    bins = reliability_bins(np.array([s.p_2m for s in has]), np.array([s.within_2m for s in has]))
-    ece = integrity(scores)["ece"]
+    it = integrity(scores)  # the same bins and ECE that metrics.json holds
+    bins, ece, n_with_p = it["reliability"], it["ece"], it["n_with_p"]
     plt = _pyplot()
     fig, (ax, axn) = plt.subplots(2, 1, figsize=(4.6, 5.2), sharex=True,
                                   gridspec_kw={"height_ratios": [3, 1]})
@@ -171,7 +170,7 @@ def reliability_diagram(path: Path, scores: Sequence[SampleScore]) -> Path | Non
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_ylabel("fraction within 2 m")
-    ax.set_title(f"reliability of p_2m (n={len(has)}, ECE={ece:.3f})")
+    ax.set_title(f"reliability of p_2m (n={n_with_p}, ECE={ece:.3f})")
     ax.legend(fontsize=7, loc="upper left")
     axn.bar([b["lo"] for b in bins], [b["n"] for b in bins], width=width, align="edge", color="0.6",
             ec="k", lw=0.5)
@@ -212,10 +211,15 @@ def _instructive(scores: Sequence[SampleScore], count: int) -> list[SampleScore]
     from .metrics import SURE_P
 
     cand = [s for s in scores if s.truth is not None and s.p_2m is not None and math.isfinite(s.pose_error_m)]
-    sure_wrong = [s for s in cand if s.p_2m >= SURE_P and not s.within_2m]
-    caught = [s for s in cand if not s.within_2m and s.hypothesis_within_2m and s not in sure_wrong]
-    other = [s for s in cand if s.hypotheses and s not in sure_wrong and s not in caught]
-    return (sure_wrong + caught + other)[:count]
+    def rank(s: SampleScore) -> int | None:
+        if s.p_2m >= SURE_P and not s.within_2m:
+            return 0
+        if not s.within_2m and s.hypothesis_within_2m:
+            return 1
+        return 2 if s.hypotheses else None
+
+    ranked = [(r, i) for i, s in enumerate(cand) if (r := rank(s)) is not None]
+    return [cand[i] for _, i in sorted(ranked)[:count]]
 
 
 def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,
