@@ -209,32 +209,39 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     if known is not None:
         nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
 
-    # values, weights (and squared values) of every template as columns (K, S*S, 2 or 3 U), once;
-    # each patch gathers its templates' columns, in the order its products take them
-    u = vals.shape[0]
+    # each patch's templates as the rows of one block: their values, then their weights (and
+    # squared values), so a patch's products take a slice, not a gather. The products see the
+    # block transposed, (K, S*S, 2n): the layout (and so the BLAS call) of a gather along a
+    # last axis, which the one-column products (a pruned pair) depend on bit for bit
+    pats, of_patch = np.unique(which, return_inverse=True)
+    order = np.argsort(of_patch.ravel(), kind="stable")  # hypotheses patch by patch
+    counts = np.bincount(of_patch.ravel(), minlength=len(pats))
+    starts = np.cumsum(counts) - counts
     parts = (vals, w4) if known is None else (vals, w4, qq)
-    cols = np.empty((k_n, s * s, len(parts) * u), np.float32)
-    for i, x in enumerate(parts):
-        cols[..., i * u:(i + 1) * u] = x.reshape(u, k_n, s * s).transpose(1, 2, 0)
+    m = len(parts)
+    rows = np.empty((m * r_n, k_n, s * s), np.float32)
+    for i0, n in zip(starts, counts):
+        t = tix[order[i0:i0 + n]]
+        for i, x in enumerate(parts):
+            rows[m * i0 + i * n:m * i0 + (i + 1) * n] = x[t].reshape(n, k_n, s * s)
 
     def back(x):  # (K, O, n) -> (n, K, O)
         return x.transpose(2, 0, 1)
 
-    for p in np.unique(which):
-        sel = np.flatnonzero(which == p)
-        n = len(sel)
-        t = tix[sel]
+    for p, i0, n in zip(pats, starts, counts):
+        sel = order[i0:i0 + n]
+        c0 = m * i0
         patch = np.asarray(patches[p], np.float32)
         win = sliding_window_view(patch, (s, s), axis=(1, 2)).reshape(k_n, o, s * s)
-        vw = cols[..., np.concatenate([t, u + t])]  # (K, S*S, 2n): values, then weights
+        vw = rows[c0:c0 + 2 * n].transpose(1, 2, 0)  # (K, S*S, 2n): values, then weights
         ab = _small_matmul(win, vw)  # (K, O, 2n)
         a[sel], b[sel] = back(ab[..., :n]), back(ab[..., n:])
-        # the windows of the squared patch (one copy, not a copy and a product of 25 windows)
-        win2 = sliding_window_view(patch * patch, (s, s), axis=(1, 2)).reshape(k_n, o, s * s)
-        b2[sel] = back(_small_matmul(win2, vw[..., n:]))
+        # the squared windows: the same float products as windows of the squared patch
+        b2[sel] = back(_small_matmul(win * win, vw[..., n:]))
         if known is not None:
             kw = sliding_window_view(np.asarray(known[p], np.float32), (s, s)).reshape(1, o, s * s)
-            kk = _small_matmul(kw, cols[..., np.concatenate([u + t, t, 2 * u + t])])  # (K, O, 3n)
+            wvq = np.concatenate([rows[c0 + n:c0 + 2 * n], rows[c0:c0 + n], rows[c0 + 2 * n:c0 + 3 * n]])
+            kk = _small_matmul(kw, wvq.transpose(1, 2, 0))  # (K, O, 3n): weights, values, squares
             nn[sel], sq[sel], qsq[sel] = back(kk[..., :n]), back(kk[..., n:2 * n]), back(kk[..., 2 * n:])
     shape = (r_n, k_n, span, span)
     a, b, b2 = a.reshape(shape), b.reshape(shape), b2.reshape(shape)
@@ -249,7 +256,12 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
 def _squared_values(vals: np.ndarray, w4: np.ndarray) -> np.ndarray:
     """``w q^2`` of templates premultiplied by their weights (``vals = w q``), float32."""
     vals = np.asarray(vals, np.float32)
-    return np.divide(vals * vals, w4, out=np.zeros(vals.shape, np.float32), where=w4 > 1e-6)
+    # divided everywhere, then zeroed: a masked ``np.divide(where=)`` runs element by element,
+    # several times slower, for the same correctly rounded quotients
+    with np.errstate(divide="ignore", invalid="ignore"):
+        qq = np.divide(vals * vals, w4)
+    np.copyto(qq, 0.0, where=~(w4 > 1e-6))
+    return qq
 
 
 def _template_moments(vals: np.ndarray, w4: np.ndarray, qq: np.ndarray):
