@@ -21,7 +21,7 @@ from ..raster import BEVRaster
 from ..stages import Retrieval
 
 __all__ = ["Positions", "cell_pool", "top_cells", "margin_of", "nms_peaks", "heading_modes", "parabola",
-           "peak_offset", "save_npz", "load_npz", "valid_fraction"]
+           "parabolas", "peak_offset", "save_npz", "load_npz", "valid_fraction"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,6 +183,15 @@ def parabola(sm: float, s0: float, sp: float) -> float:
     if not np.isfinite(den) or den >= -1e-12:
         return 0.0
     return float(np.clip(0.5 * (sm - sp) / den, -0.5, 0.5))
+
+
+def parabolas(sm: np.ndarray, s0: np.ndarray, sp: np.ndarray) -> np.ndarray:
+    """:func:`parabola` element by element over arrays, in their dtype (the same operations:
+    float32 samples give float32 offsets, as the scalar form computes them)."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        den = sm - 2.0 * s0 + sp
+        off = np.clip(0.5 * (sm - sp) / den, -0.5, 0.5)
+    return np.where(np.isfinite(den) & (den < -1e-12), off, 0)
 
 
 def peak_offset(surface: np.ndarray, i: int, j: int) -> tuple[float, float]:

@@ -684,28 +684,34 @@ class PyramidRetriever:
 
     @staticmethod
     def _local_peaks(score, pos: C.Positions, centres, yaws, offs, t: int, step: float):
-        """Best offset and heading of each centre's scores, sub-pixel and sub-step by parabola."""
+        """Best offset and heading of each centre's scores, sub-pixel and sub-step by parabola
+        (:func:`~bevclassic.retrieval._common.parabolas`), all centres at once."""
         span = 2 * t + 1
-        out = []
-        for p, (fi, fj) in enumerate(centres):
-            s = score[p].copy()
-            ii = fi - t + np.arange(span)
-            jj = fj - t + np.arange(span)
-            outside = (ii[:, None] < 0) | (ii[:, None] >= pos.shape[0]) | (jj[None] < 0) | (jj[None] >= pos.shape[1])
-            s[:, outside] = -np.inf
-            k, a, b = np.unravel_index(int(np.argmax(s)), s.shape)
-            best = float(s[k, a, b])
-            if not np.isfinite(best):
-                out.append(None)
-                continue
-            da = C.parabola(s[k, a - 1, b], best, s[k, a + 1, b]) if 0 < a < span - 1 else 0.0
-            db = C.parabola(s[k, a, b - 1], best, s[k, a, b + 1]) if 0 < b < span - 1 else 0.0
-            dk = C.parabola(s[k - 1, a, b], best, s[k + 1, a, b]) if 0 < k < len(offs) - 1 else 0.0
-            gi, gj = int(ii[a]), int(jj[b])
-            x, y = pos.world(gi + da, gj + db)
-            yaw = yaws[p] + offs[k] + dk * step
-            out.append((best, C.cell_of_point(pos.grid, (x, y)), float(x), float(y), float(yaw)))
-        return out
+        n = len(centres)
+        ij = np.asarray(centres, int).reshape(n, 2)
+        ii = ij[:, :1] - t + np.arange(span)  # (n, span) position rows of each centre's offsets
+        jj = ij[:, 1:] - t + np.arange(span)
+        outside = ((ii < 0) | (ii >= pos.shape[0]))[:, :, None] | ((jj < 0) | (jj >= pos.shape[1]))[:, None, :]
+        s = np.where(outside[:, None], np.float32(-np.inf), score)  # (n, headings, span, span)
+        p = np.arange(n)
+        k, a, b = np.unravel_index(np.argmax(s.reshape(n, -1), axis=1), s.shape[1:])
+        best = s[p, k, a, b]
+
+        def fit(at, size, lo, hi):  # sub-step offset along one axis, 0 on the edge (float64)
+            return np.where((at > 0) & (at < size - 1), C.parabolas(lo, best, hi), 0.0).astype(np.float64)
+
+        def near(x, size):  # the neighbours' indices, clipped (unused on the edge)
+            return np.maximum(x - 1, 0), np.minimum(x + 1, size - 1)
+
+        (am, ap), (bm, bp), (km, kp) = near(a, span), near(b, span), near(k, len(offs))
+        da = fit(a, span, s[p, k, am, b], s[p, k, ap, b])
+        db = fit(b, span, s[p, k, a, bm], s[p, k, a, bp])
+        dk = fit(k, len(offs), s[p, km, a, b], s[p, kp, a, b])
+        xy = pos.world(ii[p, a] + da, jj[p, b] + db)
+        cells = pos.grid.cells_of(xy, clip=True)
+        yaw = np.asarray(yaws, float) + np.asarray(offs)[k] + dk * step
+        return [(float(best[q]), (int(cells[q, 0]), int(cells[q, 1])), float(xy[q, 0]), float(xy[q, 1]),
+                 float(yaw[q])) if np.isfinite(best[q]) else None for q in range(n)]
 
     def _cells(self, hyps, coarse_cells, sep: float, *, coarse_scale: bool, unrefined=None):
         """Per-cell best refined hypothesis (with its headings) and the 10x10 cell scores.
