@@ -77,6 +77,15 @@ class Positions:
         j = int(np.clip(round((float(xy[0]) - ox) / self.resolution), 0, self.shape[1] - 1))
         return i, j
 
+    def indices_of(self, xy) -> list[tuple[int, int]]:
+        """:meth:`index_of` of each of the world points ``xy`` (n, 2)."""
+        ox, oy = self.origin
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        # np.rint rounds halves to even, as round() does
+        i = np.clip(np.rint((oy - xy[:, 1]) / self.resolution), 0, self.shape[0] - 1).astype(int)
+        j = np.clip(np.rint((xy[:, 0] - ox) / self.resolution), 0, self.shape[1] - 1).astype(int)
+        return list(zip(i.tolist(), j.tolist()))
+
     def cell(self, i: int, j: int) -> tuple[int, int]:
         return (int(self.cell_rows[i]), int(self.cell_cols[j]))
 

@@ -522,7 +522,8 @@ class PyramidRetriever:
         cfg = self.config
         # 3. fine exact masked NCC around each pair
         pf = index.positions("fine")
-        centres = [pf.index_of(pc.world(*self._peak_at(surface, i, j))) for _, i, j, _ in pairs]
+        peaks = np.array([self._peak_at(surface, i, j) for _, i, j, _ in pairs], float).reshape(-1, 2)
+        centres = pf.indices_of(pc.world(peaks[:, 0], peaks[:, 1]))
         yaws = [p[3] for p in pairs]
         # pairs are sorted by coarse score: the searched ones are a prefix
         searched = len(pairs)
@@ -541,7 +542,8 @@ class PyramidRetriever:
         debug = {"coarse_surface": surface, "coarse_cell_scores": coarse_cells,
                  "coarse_resolution": pc.resolution, "pairs": len(pairs),
                  "searched_pairs": searched,
-                 "pair_poses": [(*pc.world(i, j), yaw) for _, i, j, yaw in pairs],
+                 "pair_poses": [(*xy, p[3]) for xy, p in zip(pc.world([p[1] for p in pairs], [p[2] for p in pairs]),
+                                                             pairs)],
                  "fine_hypotheses": list(fine), "final_places": 0}
 
         # 4. re-rank the best few distinct places at the final resolution
@@ -589,7 +591,7 @@ class PyramidRetriever:
             (qz,) = F.query_pyramid(query, self.specs, edge_sigma_m=cfg.final_edge_sigma_m,
                                     resolutions=[cfg.final_resolution / cfg.supersample])
         pz = index.positions("final")
-        centres = [pz.index_of((h[2], h[3])) for h in finalists]
+        centres = pz.indices_of([(h[2], h[3]) for h in finalists])
         again = self._search_hypotheses(qz, index.final, pz, centres, [h[4] for h in finalists],
                                         [cfg.final_search_m] * len(centres), weights, active, support,
                                         resolution=cfg.final_resolution, span_deg=cfg.final_span_deg,
@@ -666,10 +668,10 @@ class PyramidRetriever:
         # pairs of one road direction share their headings: each template is made once
         uniq, tix = np.unique(np.asarray(yaws_all, float), return_inverse=True)
         vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
-        vals, wts = F.apply_support(vals, wts, *support, resolution=resolution)
         # inactive channels weigh 0 in ``combine``: their NCC is not computed (left 0)
         act = np.flatnonzero(active)
-        patches, vals, groups = patches[:, act], vals[:, act], support[1][act]
+        patches, groups = patches[:, act], support[1][act]
+        vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
         ncc = np.zeros((len(which), len(active), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
