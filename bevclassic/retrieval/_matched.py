@@ -86,11 +86,11 @@ def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple
         if shape not in spec:
             spec[shape] = template_spectrum(q, shape)
         total = channel_sum(spec[shape], map_hat_specs[k], live)
-        full = np.rot90(irfft2_head(total, shape, turned), k, axes=(-2, -1))
-        # turning the canvas moves the template's top-left corner to another corner
-        r0 = s - 1 if k in (1, 2) else 0
-        c0 = s - 1 if k in (2, 3) else 0
-        out[k * q.shape[0]:(k + 1) * q.shape[0]] = full[:, r0:r0 + oh, c0:c0 + ow]
+        # only the placements that keep the template inside the turned canvas are transformed
+        # back (the wrap-around rows are never kept); turned back, they start at the output's corner
+        inside = (turned[0] - s + 1, turned[1] - s + 1)
+        full = np.rot90(irfft2_head(total, shape, inside), k, axes=(-2, -1))
+        out[k * q.shape[0]:(k + 1) * q.shape[0]] = full[:, :oh, :ow]
     return out
 
 
