@@ -86,6 +86,13 @@ def _summary(recs: list[dict]) -> dict:
     return s
 
 
+def _paired(before: list[dict], after: list[dict], key: str) -> str:
+    """Median over samples of after / before of one stage (``-`` when it takes no time)."""
+    base = {r["id"]: r[key] for r in before if "id" in r}
+    ratios = [r[key] / base[r["id"]] for r in after if "id" in r and base[r["id"]] > 5e-5]
+    return f"{np.median(ratios):.2f}" if ratios else "-"
+
+
 #: per-sample outcomes compared between the trees
 OUTCOMES = {"top-1x1": lambda r: r["top1"], "top-3x3": lambda r: r.get("top3"), "R@1m": lambda r: r["err"] <= 1.0,
             "R@2m": lambda r: r["err"] <= 2.0}
@@ -150,6 +157,10 @@ def main(argv=None) -> int:
         # ratios as text, two decimals (the stage columns' format is for milliseconds)
         rows.append({"tree": "after / before", **{k: (f"{n[k] / b[k]:.2f}" if b[k] > 0.05 else "-") for k in keys},
                      **{k: "" for k in ("top1", "top3", "r1", "r2")}})
+        # the median of each sample's own ratio: a load spike during one tree's chunk moves the
+        # ratio of medians (which samples sit at the median changes), much less this
+        rows.append({"tree": "paired", **{k: _paired(recs["before"], recs["after"], k) for k in keys[:-1]},
+                     "mean_total": "", **{k: "" for k in ("top1", "top3", "r1", "r2")}})
     stage = [C(t, k, ".1f") for t, k in zip(("segment", "prepare", "retrieve", "align", "total (median)",
                                              "total (mean)"), keys)]
     lines += _common.markdown_table(
