@@ -117,8 +117,10 @@ class RetrievalCache:
         return retrieval
 
 
-def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, truth: Pose2D) -> dict:
-    """Run the fine stage on one cached retrieval and describe what it did."""
+def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, truth: Pose2D,
+                    truth_probe: bool = False) -> dict:
+    """Run the fine stage on one cached retrieval and describe what it did (``truth_probe``:
+    a lost sample also gets :func:`search_or_score`)."""
     true_cell = grid.cell_of(truth.xy) if grid.contains(truth.xy) else None
     top = retrieval.best
     rec: dict = {"true_cell": list(true_cell) if true_cell else None,
@@ -157,7 +159,28 @@ def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, 
     rec["slid"] = bool(rec["final"] is not None and err > 2.0 and not rec["final"]["flipped"]
                        and abs(rec["final"]["along"]) > SLIDE_RATIO * abs(rec["final"]["across"]))
     rec["loss"] = loss_label(rec) if rec["in3"] and err > 2.0 else ""
+    r0 = next((a for a in aligned if a.rank == 0), None)
+    if truth_probe and rec["loss"] and r0 is not None and r0.alignment.pose is not None:
+        rec["probe"] = search_or_score(loc, query, window, grid, r0, truth)
     return rec
+
+
+def search_or_score(loc: Localizer, query, window, grid: SearchGrid, aligned, truth: Pose2D) -> dict:
+    """Was the loss the search's or the score's? The last level refined from the true pose
+    (``last_level_peak_near``, +-1.5 m) against the answer's own last-level score: ``search``
+    when the truth's basin scores higher (the search did not reach it or the seed margin kept
+    the coarse basin), ``score`` when the answer does (no search setting keeps the truth)."""
+    from bevclassic.alignment.correlation import last_level_peak_near
+
+    al = aligned.alignment
+    last = max((k for k in al.debug if k.startswith("level") and k.endswith("_states") and k[5:-7].isdigit()),
+               key=lambda k: int(k[5:-7]))
+    answer = min(al.debug[last], key=lambda st: math.hypot(st[1][0] - al.pose.x, st[1][1] - al.pose.y))
+    peak = last_level_peak_near(query, window, grid, aligned.candidate, truth, loc.aligner.config)
+    e = pose_errors(peak.pose, truth)
+    return {"truth_err": round(e["err"], 2), "truth_score": round(peak.score, 4),
+            "answer_score": round(float(answer[2]), 4),
+            "kind": "search" if peak.score > float(answer[2]) else "score"}
 
 
 def _dataset(arg: str, limit: int | None) -> tuple[Dataset, int | None]:
@@ -166,7 +189,8 @@ def _dataset(arg: str, limit: int | None) -> tuple[Dataset, int | None]:
     return Dataset(path), int(n) if n else limit
 
 
-def run(datasets, configs: list[dict], *, cache: Path | None, limit: int | None, out: Path | None):
+def run(datasets, configs: list[dict], *, cache: Path | None, limit: int | None, out: Path | None,
+        truth_probe: bool = False):
     """Diagnose every sample under each config (interleaved); returns one record list per config."""
     locs = [Localizer(c) for c in configs]
     rcache = RetrievalCache(cache, locs[0])
@@ -184,7 +208,7 @@ def run(datasets, configs: list[dict], *, cache: Path | None, limit: int | None,
                 retrieval = rcache.get(ds, sample, query, window, grid)
                 for i, loc in enumerate(locs):
                     rec = {"dataset": ds.root.name, "id": sample.id, "config": i}
-                    rec.update(diagnose_sample(loc, query, window, grid, retrieval, sample.pose))
+                    rec.update(diagnose_sample(loc, query, window, grid, retrieval, sample.pose, truth_probe))
                     results[i].append(rec)
                     if fh is not None:
                         fh.write(json.dumps(rec) + "\n")
@@ -203,7 +227,9 @@ def summary(recs: list[dict]) -> dict:
         if r["loss"]:
             losses[r["loss"]] = losses.get(r["loss"], 0) + 1
     lost = [r for r in recs if r["loss"]]
-    return {"n": n, "top1x1": float(np.mean([r["in1"] for r in recs])), "top3x3": float(np.mean([r["in3"] for r in recs])),
+    probed = [r["probe"]["kind"] for r in lost if "probe" in r]
+    extra = {"search_losses": probed.count("search"), "score_losses": probed.count("score")} if probed else {}
+    return {**extra, "n": n, "top1x1": float(np.mean([r["in1"] for r in recs])), "top3x3": float(np.mean([r["in3"] for r in recs])),
             "r1": float(np.mean(err <= 1.0)), "r2": float(np.mean(err <= 2.0)),
             "lost_in_block": len(lost), "losses": losses,
             "flipped": sum(bool(r["final"] and r["final"]["flipped"]) for r in lost),
@@ -318,6 +344,8 @@ def main(argv=None) -> int:
                     help="re-read the per-sample records of an earlier --out instead of running")
     ap.add_argument("--report", default=None, help="write the markdown tables here")
     ap.add_argument("--labels", nargs="+", default=None, help="names of the configs in the report")
+    ap.add_argument("--truth-probe", action="store_true",
+                    help="refine each lost sample's truth at the last level: a search or a score loss?")
     ap.add_argument("--cpu", nargs="*", default=None, metavar="DATASET",
                     help="also time whole queries of every config on these datasets (PATH or PATH:N)")
     args = ap.parse_args(argv)
@@ -330,7 +358,7 @@ def main(argv=None) -> int:
             res[rec["config"]].append(rec)
     else:
         res = run(args.datasets, configs, cache=Path(args.cache) if args.cache else None, limit=args.limit,
-                  out=Path(args.out) if args.out else None)
+                  out=Path(args.out) if args.out else None, truth_probe=args.truth_probe)
     for i, recs in enumerate(res):
         print(f"config {i}: {json.dumps(summary(recs))}")
         for r in recs:
@@ -339,7 +367,8 @@ def main(argv=None) -> int:
                 print(f"  {r['dataset']}/{r['id']} loss={r['loss']} err={f['err']:.1f} along={f['along']:.1f} "
                       f"yaw_err={f['yaw_err']:.0f} rank={r['chosen_rank']} coarse_err="
                       f"{r['coarse']['err'] if r['coarse'] else -1:.1f}/{r['coarse']['yaw_err'] if r['coarse'] else -1:.0f}"
-                      f" aligned={[(a['rank'], a['score'], a['err']) for a in r['aligned']]}")
+                      f" aligned={[(a['rank'], a['score'], a['err']) for a in r['aligned']]}"
+                      + (f" probe={r['probe']}" if "probe" in r else ""))
     if args.report:
         labels = args.labels or [f"config {i}" for i in range(len(res))]
         cpu = cpu_per_query(args.cpu, configs, limit=args.limit) if args.cpu else None

@@ -358,3 +358,45 @@ def test_flipped_coarse_heading_is_recovered_with_seed_flip(scene):
     assert a.pose.distance(pose) < 0.5 and math.degrees(a.pose.yaw_error(pose)) < 0.5
     yaws = a.debug["level0_yaws_deg"]
     assert len(yaws) < 20 * 2  # two spans of +-9 deg, not the full circle
+
+
+def test_level0_counts_markings_only_within_the_reach_the_query_saw(scene):
+    """A segmenter that sees paint only up to 15 m: the map's farther markings are no evidence
+    against the true placement at level 0 either, so its level-0 score rises (the plain mask
+    counts them as missed) and the answer stays on the known pose."""
+    from bevclassic.raster import MARKING_CLASSES
+
+    pose, query, window, grid = scene
+    h, w = query.shape
+    ego = query.frame.to_ego(np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5), -1).reshape(-1, 2))
+    far = (np.hypot(ego[:, 0], ego[:, 1]) > 15.0).reshape(h, w)
+    layers = query.layers.copy()
+    for c in MARKING_CLASSES:
+        layers[query.classes.index(c), far] = 0.0
+    near = BEVRaster(layers, query.classes, query.frame, query.valid)
+    cand = Candidate(grid.cell_of(pose.xy), 1.0, pose=Pose2D(pose.x + 2.0, pose.y - 1.0, pose.yaw + 0.05))
+    runs = {flag: registry.create("aligner", "correlation", {"level0_marking_reach": flag}).align(
+        near, window, grid, cand) for flag in (False, True)}
+    assert all(a.ok for a in runs.values())
+    assert runs[True].debug["level0_best"] > runs[False].debug["level0_best"] + 0.01
+    assert runs[True].pose.distance(pose) < 0.5
+    assert math.degrees(runs[True].pose.yaw_error(pose)) < 1.0
+
+
+def test_last_level_peak_near_refines_a_pose_to_the_known_one(scene):
+    """Refined from 0.6 m and 0.6 deg off the known pose, the last level's local search lands on
+    it with the score the full search gives its answer there."""
+    from bevclassic.alignment.correlation import CorrelationAligner, last_level_peak_near
+
+    pose, query, window, grid = scene
+    cand = Candidate(grid.cell_of(pose.xy), 1.0, pose=pose)
+    a = registry.create("aligner", "correlation").align(query, window, grid, cand)
+    answer = max(a.debug["level2_states"], key=lambda st: st[2])
+    off = Pose2D(pose.x + 0.5, pose.y - 0.33, pose.yaw + math.radians(0.6))
+    peak = last_level_peak_near(query, window, grid, cand, off, CorrelationAligner.Config())
+    assert peak.pose.distance(pose) < 0.3
+    assert math.degrees(peak.pose.yaw_error(pose)) < 0.5
+    assert peak.score == pytest.approx(answer[2], abs=5e-3)  # same basin; pixel phase of the canvas differs
+    far = last_level_peak_near(query, window, grid, cand, Pose2D(pose.x + 6.0, pose.y + 4.0, pose.yaw),
+                               CorrelationAligner.Config())
+    assert far.pose.distance(pose) > 4.0 and far.score < peak.score  # 1.5 m reach: stays away

@@ -22,10 +22,10 @@ parabolic fits.
   along the road) beats it at the last level by more than ``seed_margin``.
 * Unknown query pixels do not count (masked NCC, :mod:`bevclassic.ncc`); the multi-class
   score is the joint NCC of the stacked, weighted classes. The marking classes weigh
-  ``DEFAULT_CLASS_WEIGHTS`` (10x the areas: they place a query along a road), and at the
-  finer levels they count only within the reach the query saw markings at
-  (``marking_reach``): a segmenter sees paint less far than road, so a mapped crossing
-  beyond that reach is no evidence against a placement.
+  ``DEFAULT_CLASS_WEIGHTS`` (10x the areas: they place a query along a road), and at
+  every level they count only within the reach the query saw markings at
+  (``marking_reach``, ``level0_marking_reach``): a segmenter sees paint less far than road,
+  so a mapped crossing beyond that reach is no evidence against a placement.
 * Finer levels search +-8 m (1 m/px and 0.5 m/px) around each hypothesis with the map
   variance of the NCC computed at every placement: narrower windows, or the variance
   taken at the window centre only, lost queries whose level-0 peak had slid along a road
@@ -66,7 +66,7 @@ from ._search import (SearchRegion, canvas_ncc, common_classes, map_canvas, quer
                       valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
-           "correlation_search", "placement_ncc"]
+           "correlation_search", "placement_ncc", "last_level_peak_near"]
 
 #: answers at or above this confidence are the trustworthy ones
 CONFIDENCE_THRESHOLD = 0.3
@@ -156,11 +156,16 @@ def _templates(level: _Level, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int,
               centre: tuple[int, int] | None = None, var: np.ndarray | None = None) -> np.ndarray:
     """NCC surfaces for each heading; with ``centre`` the map variance is taken there,
-    with ``var`` (the spectrum's ``variance`` surface) that one is used for every heading."""
+    with ``var`` (the spectrum's ``variance`` surface) that one is used for every heading;
+    on a grouped spectrum without ``var`` each heading gets its own exact variance."""
     out = []
     for s in range(0, len(yaws), batch):
         t, m = _templates(level, yaws[s:s + batch])
-        if var is not None:  # one variance surface (a MapSpectrum or a GroupedMapSpectrum)
+        if var is None and centre is None and isinstance(spec, GroupedMapSpectrum):
+            # level 0 sweeps headings tens of degrees apart: the variance of each under its own mask
+            out.append(np.concatenate([spec.ncc(t[k:k + 1], m[k:k + 1], spec.variance(m[k]))
+                                       for k in range(len(t))]))
+        elif var is not None:  # one variance surface (a MapSpectrum or a GroupedMapSpectrum)
             out.append(spec.ncc(t, m, var))
         elif centre is not None:
             out.append(joint_ncc_centre_var(spec, t, m, centre))
@@ -212,16 +217,48 @@ def _pick_peaks(vol: np.ndarray, yaws_deg: np.ndarray, xy: np.ndarray, n: int,
     return picks
 
 
-def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion, seeds: list[float],
-                       cfg: "CorrelationAligner.Config", seed_pose: Pose2D | None = None) -> tuple[Peak | None, float, float, dict]:
-    """Run the coarse-to-fine search; returns (best peak, level-0 best, level-0 second, debug)."""
+def _prepare_levels(query: BEVRaster, window: MapRaster, cfg: "CorrelationAligner.Config"):
+    """(classes, per-class amplitude weights, one prepared query per level)."""
     classes = common_classes(query, window)
     weights = np.array([float(cfg.class_weights.get(c, 1.0)) for c in classes], np.float32)
     weights = np.sqrt(np.maximum(weights, 0.0))
     blurs = cfg.blur_m or (0.0,) * len(cfg.resolutions)
     reach = marking_reach_m(query, classes) if cfg.marking_reach == "seen" else None
-    levels = [_prepare_level(query, classes, r, weights, b, reach if li > 0 else None)
+    levels = [_prepare_level(query, classes, r, weights, b,
+                             reach if li > 0 or cfg.level0_marking_reach else None)
               for li, (r, b) in enumerate(zip(cfg.resolutions, blurs))]
+    return classes, weights, levels
+
+
+def _variance_mode(cfg: "CorrelationAligner.Config", li: int) -> str:
+    """How level ``li`` (>= 1) takes the map variance (see ``Config.refine_variance``)."""
+    last = li == len(cfg.resolutions) - 1
+    if cfg.refine_variance == "centre" or (cfg.refine_variance == "last" and last):
+        return "centre"
+    return "shared" if cfg.refine_variance == "shared" else "exact"
+
+
+def last_level_peak_near(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
+                         pose: Pose2D, cfg: "CorrelationAligner.Config", radius_m: float = 1.5) -> Peak:
+    """The last level's best placement within ``radius_m`` (and a step or two of heading) of
+    ``pose``, with the score the search gives its states. A diagnosis: refined from the true
+    pose, it tells a search loss (the truth's basin scores higher than the answer, the search
+    did not reach it) from a score loss (the answer scores higher)."""
+    if len(cfg.resolutions) < 2:
+        raise ValueError("the aligner has one level only: no local last-level search")
+    classes, weights, levels = _prepare_levels(query, window, cfg)
+    li = len(levels) - 1
+    steps = cfg.heading_steps_deg
+    st = _refine(window, classes, weights, levels[li], search_region(window, grid, candidate),
+                 math.degrees(pose.yaw), np.array([pose.x, pose.y]), float(steps[li]), float(steps[li - 1]),
+                 radius_m, cfg, _variance_mode(cfg, li))
+    return Peak(_state_pose(st), st[2])
+
+
+def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion, seeds: list[float],
+                       cfg: "CorrelationAligner.Config", seed_pose: Pose2D | None = None) -> tuple[Peak | None, float, float, dict]:
+    """Run the coarse-to-fine search; returns (best peak, level-0 best, level-0 second, debug)."""
+    classes, weights, levels = _prepare_levels(query, window, cfg)
     steps = [float(s) for s in cfg.heading_steps_deg]
 
     # -- level 0: all positions of the block, seeded or full heading sweep -----------------
@@ -234,7 +271,8 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
         yaws = np.unique(np.round(np.concatenate([math.degrees(s) + offs for s in seeds]) % 360.0, 6))
     else:
         yaws = np.arange(0.0, 360.0 - 1e-9, steps[0])
-    spec0, frame0 = _search_canvas(window, classes, weights, lv0, region.block)
+    spec0, frame0 = _search_canvas(window, classes, weights, lv0, region.block,
+                                   grouped=cfg.level0_marking_reach)
     vol = _surfaces(lv0, np.radians(yaws), spec0, cfg.batch)
     oh, ow = vol.shape[1:]
     rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
@@ -275,9 +313,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
             ranked = sorted(states, key=lambda st: -st[2])
             states = ranked[: cfg.final_hypotheses] + [st for st in ranked[cfg.final_hypotheses:]
                                                        if st[4]]
-        local_var = ("centre" if (cfg.refine_variance == "centre"
-                                  or (cfg.refine_variance == "last" and li == len(levels) - 1))
-                     else "shared" if cfg.refine_variance == "shared" else "exact")
+        local_var = _variance_mode(cfg, li)
         states = [(*_refine(window, classes, weights, levels[li], region, yaw_deg, xy, steps[li],
                             steps[li - 1], cfg.refine_radius_m[li - 1], cfg, local_var), s0, sd)
                   for yaw_deg, xy, _score, s0, sd in states]
@@ -433,10 +469,13 @@ class CorrelationAligner:
         #: relative weight of each class in the joint NCC (classes not named weigh 1; a
         #: mapping given here replaces the default one)
         class_weights: dict = field(default_factory=lambda: dict(DEFAULT_CLASS_WEIGHTS))
-        #: where the marking classes count at the finer levels: wherever the query is valid
+        #: where the marking classes count: wherever the query is valid
         #: ("valid"), or only within the distance of the farthest marking the query saw
         #: ("seen"; segmenters see markings less far than areas; needs refine_variance "shared")
         marking_reach: Literal["valid", "seen"] = "seen"
+        #: with "seen", level 0 too counts the markings only within that reach (each heading then
+        #: needs the map variance of both class groups; False: level 0 under the plain mask)
+        level0_marking_reach: bool = True
         #: decline queries with less observed area than this fraction
         min_valid_fraction: float = 0.05
         #: decline answers below this confidence (0 = return every answer, flagged by confidence)
