@@ -13,7 +13,8 @@ per sample (``--cache``) and only the fine stage runs again for each variant; a
 variant is ``--set key=value`` on top of ``--preset``, as in ``bevclassic eval``.
 ``--vs`` runs further configurations on the same samples in the same process and
 prints the paired fixed / broken counts against the first and the CPU times (``time.process_time`` of
-the fine stage, interleaved sample by sample, so machine load hits both alike)::
+the fine stage, interleaved sample by sample, so machine load hits both alike). ``--truth-probe``
+also tells each loss's search from its score (:func:`search_or_score`)::
 
     PYTHONPATH=. .venv/bin/python eval/bench_fine.py DATASET [DATASET ...] --out OUT.jsonl \\
         [--set aligner.options.seed_radius_m=8] [--vs 'select=confidence top_k=1' ...] [--limit N]

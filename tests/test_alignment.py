@@ -400,3 +400,33 @@ def test_last_level_peak_near_refines_a_pose_to_the_known_one(scene):
     far = last_level_peak_near(query, window, grid, cand, Pose2D(pose.x + 6.0, pose.y + 4.0, pose.yaw),
                                CorrelationAligner.Config())
     assert far.pose.distance(pose) > 4.0 and far.score < peak.score  # 1.5 m reach: stays away
+
+
+def test_bench_fine_tells_a_search_loss_from_a_score_loss(scene):
+    """eval/bench_fine.py's probe on a right answer: refined from the known pose it finds the
+    answer's own basin (a tie, within the canvas' pixel phase); refined from a pose 20 m away
+    (a pretend truth the answer missed) it scores lower than the answer: a score loss."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    from bevclassic.localizer import AlignedCandidate, Localizer
+    from bevclassic.presets import resolve
+
+    eval_dir = Path(__file__).resolve().parents[1] / "eval"
+    sys.path.insert(0, str(eval_dir))
+    try:
+        spec = importlib.util.spec_from_file_location("bench_fine", eval_dir / "bench_fine.py")
+        bench = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench)
+    finally:
+        sys.path.remove(str(eval_dir))
+    pose, query, window, grid = scene
+    loc = Localizer(resolve("fast")[1])
+    cand = Candidate(grid.cell_of(pose.xy), 1.0, pose=pose)
+    aligned = AlignedCandidate(0, cand, loc.aligner.align(query, window, grid, cand), 0.0)
+    same = bench.search_or_score(loc, query, window, grid, aligned, pose)
+    assert same["truth_err"] < 0.3 and abs(same["truth_score"] - same["answer_score"]) < 5e-3
+    away = Pose2D(pose.x + 20.0 * math.cos(pose.yaw), pose.y + 20.0 * math.sin(pose.yaw), pose.yaw)
+    other = bench.search_or_score(loc, query, window, grid, aligned, away)
+    assert other["kind"] == "score" and other["truth_score"] < other["answer_score"] - 0.05
