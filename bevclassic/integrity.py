@@ -58,13 +58,16 @@ FEATURES: tuple[str, ...] = (
     "coarse_margin", "cell_separation", "rank", "coarse_shift_m",
     "level0_margin", "final_score", "rival_gap",
     "local_peak", "slide_gap", "flip_gap", "along_m", "across_m",
+    "coarse_gap", "latest_drop", "latest_gap",
 )
 #: the value a feature takes when its evidence does not exist (no rival found, another aligner)
 MISSING: dict[str, float] = {"level0_margin": 0.0, "final_score": 0.0, "rival_gap": 0.2,
-                             "coarse_shift_m": 0.0, "cell_separation": 0.0}
+                             "coarse_shift_m": 0.0, "cell_separation": 0.0,
+                             "coarse_gap": 0.2, "latest_drop": 0.0, "latest_gap": 0.2}
 #: sign each coefficient is held to (more margin never lowers p_2m, a longer ridge never raises it)
 MONOTONE: dict[str, int] = {"slide_gap": 1, "flip_gap": 1, "rival_gap": 1, "level0_margin": 1,
-                            "local_peak": 1, "along_m": -1}
+                            "local_peak": 1, "along_m": -1, "coarse_gap": 1, "latest_gap": 1,
+                            "latest_drop": -1}
 #: local surface: resolution, radius searched around the answer, and what counts as "elsewhere"
 LOCAL_RES_M = 1.0
 LOCAL_RADIUS_M = 24.0
@@ -73,6 +76,11 @@ FAR_M = 3.0
 #: a rival farther than this (or turned more than RIVAL_DEG) is a different answer
 RIVAL_M = 2.0
 RIVAL_DEG = 20.0
+#: coarse candidates scored as far rivals, the radius searched around each coarse pose and
+#: the heading step either side of it (the pyramid's fine stage steps 2.5 deg, 2 m/px)
+COARSE_RIVALS = 3
+RIVAL_SEARCH_M = 4.0
+RIVAL_YAW_STEP_DEG = 1.25
 #: hypotheses whose score is more than this below the answer's are not listed
 HYPOTHESIS_GAP = 0.08
 MAX_HYPOTHESES = 4
@@ -111,15 +119,10 @@ def best_pose(result) -> Pose2D | None:
     return al.pose if al is not None and al.pose is not None else None
 
 
-def local_surface(query, window, pose: Pose2D, *, radius_m: float = LOCAL_RADIUS_M,
-                  resolution: float = LOCAL_RES_M) -> LocalSurface | None:
-    """The query's masked NCC at every position within ``radius_m`` of ``pose``.
-
-    None when the query and map share no class or the query observed nothing.
-    """
-    from .ncc import MapSpectrum, joint_ncc
-    from .alignment._search import (common_classes, map_canvas, query_at, rotate_query,
-                                    rotated_canvas_frame, valid_radius_m)
+def _prepared(query, window, resolution: float = LOCAL_RES_M):
+    """(classes, layers, valid, frame, canvas) of the query at ``resolution`` for
+    :func:`_surface`; None when the query and map share no class or nothing was observed."""
+    from .alignment._search import common_classes, query_at, rotated_canvas_frame, valid_radius_m
 
     classes = common_classes(query, window)
     if not classes or not np.any(query.valid):
@@ -130,18 +133,109 @@ def local_surface(query, window, pose: Pose2D, *, radius_m: float = LOCAL_RADIUS
         layers, valid, qframe = query_at(query, classes, query.frame.resolution)
     if not np.any(valid > 0.5):
         return None
-    canvas = rotated_canvas_frame(qframe, valid_radius_m(valid > 0.5, qframe))
-    t, m = zip(*(rotate_query(layers, valid, qframe, y, canvas) for y in (pose.yaw, pose.yaw + math.pi)))
+    return classes, layers, valid, qframe, rotated_canvas_frame(qframe, valid_radius_m(valid > 0.5, qframe))
+
+
+def _surface(prep, window, x: float, y: float, yaws, radius_m: float, *, shared_var: bool = False
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Masked NCC of a prepared query at each of ``yaws`` and every position within
+    ``radius_m`` of (x, y): ((len(yaws), h, w) scores, (h, w, 2) world positions).
+    ``shared_var``: one map-variance surface (the middle heading's) for headings a degree
+    or so apart, which costs about half (:func:`bevclassic.ncc.joint_ncc_shared_var`)."""
+    from .ncc import MapSpectrum, joint_ncc
+    from .alignment._search import map_canvas, rotate_queries
+
+    classes, layers, valid, qframe, canvas = prep
+    t, m = rotate_queries(layers, valid, qframe, list(yaws), canvas)
     h = canvas.bounds[2] + radius_m
-    mlayers, _known, frame = map_canvas(window, classes, (pose.x - h, pose.y - h, pose.x + h, pose.y + h),
-                                        qframe.resolution)
+    mlayers, _known, frame = map_canvas(window, classes, (x - h, y - h, x + h, y + h), qframe.resolution)
     spec = MapSpectrum(mlayers, canvas.shape)
-    vol = joint_ncc(spec, np.stack(t), np.stack(m))
+    vol = spec.ncc(t, m, spec.variance(m[len(m) // 2])) if shared_var else joint_ncc(spec, t, m)
     oh, ow = vol.shape[1:]
     rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
     d = canvas.shape[0]
-    xy = frame.to_world(np.stack([cc + d / 2, rr + d / 2], -1).astype(float))
+    return vol, frame.to_world(np.stack([cc + d / 2, rr + d / 2], -1).astype(float))
+
+
+def local_surface(query, window, pose: Pose2D, *, radius_m: float = LOCAL_RADIUS_M,
+                  resolution: float = LOCAL_RES_M, prep=None) -> LocalSurface | None:
+    """The query's masked NCC at every position within ``radius_m`` of ``pose``.
+
+    None when the query and map share no class or the query observed nothing.
+    """
+    prep = _prepared(query, window, resolution) if prep is None else prep
+    if prep is None:
+        return None
+    vol, xy = _surface(prep, window, pose.x, pose.y, (pose.yaw, pose.yaw + math.pi), radius_m)
     return LocalSurface(vol[0], vol[1], xy)
+
+
+def _peak_near(prep, window, x: float, y: float, yaws, radius_m: float) -> tuple[float, Pose2D]:
+    """The best score of a prepared query within ``radius_m`` of (x, y) at any of ``yaws``."""
+    vol, xy = _surface(prep, window, x, y, yaws, radius_m, shared_var=len(yaws) > 1)
+    d = np.hypot(xy[..., 0] - x, xy[..., 1] - y)
+    v = np.where(d[None] <= radius_m, vol, -np.inf)
+    k, i, j = np.unravel_index(int(np.argmax(v)), v.shape)
+    return float(v[k, i, j]), Pose2D(float(xy[i, j, 0]), float(xy[i, j, 1]), wrap_angle(float(yaws[k])))
+
+
+def _coarse_rival_poses(result, pose: Pose2D) -> list[Pose2D]:
+    """Coarse poses of the best other retrieval candidates that the local surface around the
+    answer does not cover (farther than LOCAL_RADIUS_M, or turned other than ~0 / 180 deg),
+    at most COARSE_RIVALS: a look-alike elsewhere that the fine stage never aligned."""
+    out: list[Pose2D] = []
+    for c in result.retrieval.candidates if result.retrieval is not None else ():
+        if len(out) >= COARSE_RIVALS:
+            break
+        q = c.pose
+        if q is None or not all(math.isfinite(v) for v in (q.x, q.y, q.yaw)):
+            continue
+        turn = abs(math.degrees(wrap_angle(q.yaw - pose.yaw)))
+        if q.distance(pose) <= LOCAL_RADIUS_M - RIVAL_SEARCH_M and min(turn, 180.0 - turn) <= RIVAL_DEG:
+            continue
+        if any(q.distance(o) <= 2 * RIVAL_SEARCH_M and not _differs(q, o) for o in out):
+            continue
+        out.append(q)
+    return out
+
+
+def _yaws_around(yaw: float) -> tuple[float, ...]:
+    step = math.radians(RIVAL_YAW_STEP_DEG)
+    return (yaw - step, yaw, yaw + step)
+
+
+def _rival_features(result, window, pose: Pose2D, prep, local_peak: float) -> tuple[dict, list]:
+    """Far look-alikes among the coarse candidates, scored like the answer's local peak, and
+    the latest frame alone (when history frames were fused) at the answer and at them.
+
+    ``coarse_gap``: the answer's local peak minus the best coarse rival's;
+    ``latest_drop``: the fused query's local peak minus the latest frame's at the answer
+    (0 with one frame); ``latest_gap``: the latest frame's score at the answer minus its
+    best at the coarse rivals (``coarse_gap`` with one frame). History frames carry their
+    own odometry error: a fused pose the latest frame does not prefer is less certain.
+    """
+    rivals = []
+    for q in _coarse_rival_poses(result, pose):
+        score, at = _peak_near(prep, window, q.x, q.y, _yaws_around(q.yaw), RIVAL_SEARCH_M)
+        if math.isfinite(score) and _differs(at, pose):
+            rivals.append((at, score))
+    out = {}
+    if rivals:
+        out["coarse_gap"] = float(np.clip(local_peak - max(s for _, s in rivals), -1.0, 1.0))
+    latest = getattr(result, "latest", None)
+    lprep = _prepared(latest, window) if latest is not None else None
+    if lprep is None:
+        if "coarse_gap" in out:
+            out["latest_gap"] = out["coarse_gap"]
+        return out, [(p, s, "coarse") for p, s in rivals]
+    here, _ = _peak_near(lprep, window, pose.x, pose.y, (pose.yaw,), NEAR_M)
+    if not math.isfinite(here):
+        return out, [(p, s, "coarse") for p, s in rivals]
+    out["latest_drop"] = float(np.clip(local_peak - here, -1.0, 1.0))
+    if rivals:
+        there = max(_peak_near(lprep, window, p.x, p.y, (p.yaw,), NEAR_M)[0] for p, _ in rivals)
+        out["latest_gap"] = float(np.clip(here - there, -1.0, 1.0))
+    return out, [(p, s, "coarse") for p, s in rivals]
 
 
 def _final_states(alignment) -> list[tuple[Pose2D, float]]:
@@ -263,7 +357,8 @@ def evidence(result, window) -> Evidence:
         return Evidence({}, (), "integrity: the pose is not finite")
     feats = {**MISSING, **_query_features(result.query, result.frames_used), **_coarse_features(result, pose)}
     fine, rivals = _fine_features(result, pose)
-    surf = local_surface(result.query, window, pose)
+    prep = _prepared(result.query, window)
+    surf = local_surface(result.query, window, pose, prep=prep)
     local, local_rivals = _local_features(surf, pose)
     if surf is not None and not (np.isfinite(local.get("local_peak", 0.0))):
         return Evidence({}, (), "integrity: the local score surface is not finite")
@@ -272,6 +367,8 @@ def evidence(result, window) -> Evidence:
                  "across_m": LOCAL_RADIUS_M}
     feats.update(fine)
     feats.update(local)
+    far, far_rivals = _rival_features(result, window, pose, prep, feats["local_peak"]) if surf is not None else ({}, [])
+    feats.update(far)
     bad = [k for k in FEATURES if not math.isfinite(float(feats[k]))]
     if bad:
         return Evidence({}, (), f"integrity: non-finite evidence ({', '.join(bad)})")
@@ -284,6 +381,12 @@ def evidence(result, window) -> Evidence:
             continue
         f = dict(feats, **{gap_key: score - feats["local_peak"], "local_peak": score})
         hyps.append((p, src, f, score - feats["local_peak"]))
+    for p, score, src in far_rivals:
+        gap = score - feats["local_peak"]
+        if gap < -HYPOTHESIS_GAP:
+            continue
+        f = dict(feats, coarse_gap=gap, latest_gap=-feats["latest_gap"], local_peak=score)
+        hyps.append((p, src, f, gap))
     if "final_score" in fine:
         for p, score, src in rivals:
             if fine["final_score"] - score > HYPOTHESIS_GAP:

@@ -177,6 +177,9 @@ class LocalizationResult:
         within 2 m of the truth; 0 when no pose exists.
     hypotheses : tuple of Hypothesis
         Other poses that the evidence could not rule out, best first, each with its p_2m.
+    latest : BEVRaster or None
+        The current frame alone when history frames were fused into ``query`` (None
+        otherwise): :mod:`bevclassic.integrity` checks that it agrees with the pose.
     """
 
     ok: bool
@@ -192,6 +195,7 @@ class LocalizationResult:
     frames_used: int = 1
     p_2m: float = 0.0
     hypotheses: tuple[Hypothesis, ...] = ()
+    latest: BEVRaster | None = None
 
     @property
     def alignment(self) -> Alignment | None:
@@ -312,8 +316,11 @@ class Localizer:
         with watch("fuse"):
             fused = self.fuse_history(query, history)
             frames_used = 1 + (min(len(history), self.config.frames - 1) if fused is not query else 0)
+            latest = query if frames_used > 1 else None
             if tuple(fused.classes) != tuple(window.classes):
                 fused = fused.with_classes(window.classes)
+            if latest is not None and tuple(latest.classes) != tuple(window.classes):
+                latest = latest.with_classes(window.classes)
         if index is None:
             with watch("prepare"):
                 index = self.prepare(window, grid)
@@ -323,7 +330,7 @@ class Localizer:
 
         def finish(ok, pose, reason, conf, aligned, chosen):
             result = LocalizationResult(ok, pose, reason, float(conf), cell, retrieval, tuple(aligned),
-                                        chosen, watch.times, fused, frames_used)
+                                        chosen, watch.times, fused, frames_used, latest=latest)
             # p_2m and hypotheses from the evidence (never the truth); see bevclassic.integrity
             with watch("integrity"):
                 result = integrity.assess(result, window, self.config)

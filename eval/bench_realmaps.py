@@ -85,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--levels", nargs="+", default=["clean", "noisy"])
     ap.add_argument("--maps", nargs="+", default=None, help="subset of map names (default: all)")
     ap.add_argument("--work", default=str(REPO / "runs" / "realmaps"))
+    ap.add_argument("--seed", type=int, default=0, help="dataset seed of --localize (default 0; seeds 1-99 tune, "
+                    ">= 100 report)")
     ap.add_argument("--history-maps", nargs="*", default=["nuscenes-onenorth", "nuscenes-hollandvillage"],
                     help="maps that also get a noisy dataset with history, evaluated at frames 1 and K")
     ap.add_argument("--history-frames", type=int, default=4, help="K for --history-maps (default 4)")
@@ -230,8 +232,17 @@ def map_path(rel: str, data: Path) -> Path:
     return data / rel
 #: the localization tables' result columns (after map, level, preset[, frames], queries)
 RECALL_TITLES = ("top-1x1 %", "top-3x3 %", "R@1 m %", "R@2 m %", "R@5 m %", "R@10 m %", "CPU ms/query")
-PAPER = ("paper, nuScenes val, learned BEV", "46.7", "86.4", "38.5-39.8", "52-54", "-", "-", "-")
-PAPER_GT = ("paper, nuScenes val, ground-truth BEV", "50.9", "89.9", "-", "-", "-", "-", "-")
+INTEGRITY_TITLES = ("p_2m ECE", "cov@0.9 %", "prec@0.9 %", "sure and wrong")
+PAPER = ("paper, nuScenes val, learned BEV", "46.7", "86.4", "38.5-39.8", "52-54", "-", "-", "-", "-", "-", "-", "-")
+PAPER_GT = ("paper, nuScenes val, ground-truth BEV", "50.9", "89.9", "-", "-", "-", "-", "-", "-", "-", "-", "-")
+
+
+def _integrity_cells(o: dict) -> tuple[str, ...]:
+    """p_2m calibration of a run (``sure and wrong``: p_2m >= 0.9 and more than 10 m off)."""
+    m = o.get("integrity") or {}
+    at = (m.get("at") or {}).get("0.9") or {}
+    return ("-" if m.get("ece") is None else f"{m['ece']:.3f}", pct(at.get("coverage")), pct(at.get("precision")),
+            str(m.get("sure_and_wrong", "-")))
 
 
 def _characterize(ds_dir: Path) -> dict:
@@ -262,16 +273,17 @@ def dataset_ready(out: Path, samples: int) -> bool:
         return False
 
 
-def _build(name: str, level: str, data: Path, work: Path, samples: int, frames: int = 1) -> Path:
+def _build(name: str, level: str, data: Path, work: Path, samples: int, frames: int = 1, seed: int = 0) -> Path:
     from bevclassic.builders import build_from_map
     from bevclassic.synth import write_dataset
 
-    out = work / "data" / (f"{name}_{level}_n{samples}" + (f"_f{frames}" if frames > 1 else ""))
+    out = work / "data" / (f"{name}_{level}_n{samples}" + (f"_f{frames}" if frames > 1 else "")
+                           + (f"_s{seed}" if seed else ""))
     if dataset_ready(out, samples):
         return out
     rel, fmt = MAPS[name]
     if fmt == "synth":
-        write_dataset(out, seed=0, samples=samples, level=level, frames=frames, overwrite=True)
+        write_dataset(out, seed=seed, samples=samples, level=level, frames=frames, overwrite=True)
     else:
         vm = read_vector_map(map_path(rel, data), fmt)
         if name in ONLY_CLASSES:
@@ -280,7 +292,7 @@ def _build(name: str, level: str, data: Path, work: Path, samples: int, frames: 
             vm = VectorMap(tuple(f for f in vm.features if f.cls in ONLY_CLASSES[name]), frame=vm.frame,
                            source=vm.source, repairs=vm.repairs, notes=vm.notes, lanes=vm.lanes,
                            projection=vm.projection)
-        build_from_map(vm, out, samples=samples, level=level, seed=0,
+        build_from_map(vm, out, samples=samples, level=level, seed=seed,
                        frames=frames, name=name, overwrite=True)
     return out
 
@@ -304,15 +316,16 @@ def localize(args, data: Path) -> int:
             continue
         for name in names:
             for level in args.levels:
-                ds = _build(name, level, data, work, args.samples)
+                ds = _build(name, level, data, work, args.samples, seed=args.seed)
                 if name not in chars:
                     chars[name] = _characterize(ds)
-                run = evaluate(ds, work / "runs" / f"{name}_{level}_{preset}", cfg, label=label, plots=False)
+                run = evaluate(ds, work / "runs" / (f"{name}_{level}_{preset}" + (f"_s{args.seed}" if args.seed else "")),
+                               cfg, label=label, plots=False)
                 o = run.metrics["splits"]["overall"]
                 t = run.metrics.get("timing") or {}
                 rows.append((f"{name}", level, preset, str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
                              *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
-                             "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
+                             "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}", *_integrity_cells(o)))
                 print(" | ".join(rows[-1]), flush=True)
     for spec in args.extra_runs:
         try:
@@ -332,38 +345,42 @@ def localize(args, data: Path) -> int:
         t = run.metrics.get("timing") or {}
         rows.append((name, level, preset + (f" (first {limit})" if limit else ""), str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
                      *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
-                     "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
+                     "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}", *_integrity_cells(o)))
         print(" | ".join(rows[-1]), flush=True)
     hist_rows = []
     ran = [p for p in args.presets if not any(n.startswith(f"preset `{p}`") for n in notes)]
     K = args.history_frames
     for name in (args.history_maps if ran else []):
-        ds = _build(name, "noisy", data, work, args.history_samples or args.samples, frames=K)
+        ds = _build(name, "noisy", data, work, args.history_samples or args.samples, frames=K, seed=args.seed)
         for k in (1, K):
             label, cfg = resolve(ran[0], {"frames": k})
-            run = evaluate(ds, work / "runs" / f"{name}_noisy_f{K}_{ran[0]}_k{k}", cfg, label=label, plots=False)
+            run = evaluate(ds, work / "runs" / (f"{name}_noisy_f{K}_{ran[0]}_k{k}" + (f"_s{args.seed}" if args.seed else "")),
+                           cfg, label=label, plots=False)
             o = run.metrics["splits"]["overall"]
             t = run.metrics.get("timing") or {}
             hist_rows.append((name, "noisy", ran[0], str(k), str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
                               *(pct(o["recall_m"].get(j)) for j in ("1", "2", "5", "10")),
-                              "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}"))
+                              "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}", *_integrity_cells(o)))
             print(" | ".join(hist_rows[-1]), flush=True)
     lines = _common.header("Localization on real maps (from-map datasets) beside synthetic towns and the paper",
                            __file__, args.argv)
     lines += [f"Datasets and runs under `{args.work}`, resumable. Each dataset: "
               f"{args.samples} samples by the paper's protocol (pose on the drivable area heading along the road, "
               "500 m window, truth within +-200 m of its centre, 10 x 10 cells), ground-truth queries "
-              "(100 m x 100 m, 0.5 m/px) corrupted at the level; seed 0. CPU ms per query with "
-              "time.process_time() on one core of a shared 2-core machine.", ""]
+              f"(100 m x 100 m, 0.5 m/px) corrupted at the level; seed {args.seed}. CPU ms per query with "
+              "time.process_time() on one core of a shared 2-core machine. p_2m columns: ECE over 10 bins, "
+              "coverage / precision (within 2 m) at p_2m >= 0.9, sure and wrong = p_2m >= 0.9 and > 10 m off.", ""]
     paper = [(PAPER[0], "-", "-", "-") + PAPER[1:], (PAPER_GT[0], "-", "-", "-") + PAPER_GT[1:]]
-    lines += _common.markdown_table(["map", "level", "preset", "queries", *RECALL_TITLES], rows + paper)
+    lines += _common.markdown_table(["map", "level", "preset", "queries", *RECALL_TITLES, *INTEGRITY_TITLES],
+                                    rows + paper)
     lines += [""]
     if notes:
         lines += ["Notes: " + "; ".join(notes), ""]
     if hist_rows:
         lines += [f"## Multi-frame: the same noisy samples with {K - 1} history frames (5 m apart, odometry drift)",
                   ""]
-        lines += _common.markdown_table(["map", "level", "preset", "frames", "queries", *RECALL_TITLES], hist_rows)
+        lines += _common.markdown_table(["map", "level", "preset", "frames", "queries", *RECALL_TITLES,
+                                         *INTEGRITY_TITLES], hist_rows)
         lines += [""]
     cls_names = next(iter(chars.values()))["shares"] if chars else {}
     lines += ["## What the windows of each map look like", "",

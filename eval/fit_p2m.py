@@ -44,6 +44,9 @@ SETS = {
         ("synth_hard_s14", "synth", "hard", 14, 40, 1),
         ("synth_hard_s15", "synth", "hard", 15, 25, 1),
         ("synth_noisy_f4_s16", "synth", "noisy", 16, 25, 4),
+        ("synth_hard_f4_s17", "synth", "hard", 17, 30, 4),
+        ("synth_noisy_f8_s18", "synth", "noisy", 18, 30, 8),
+        ("synth_hard_f8_s19", "synth", "hard", 19, 30, 8),
         ("av2_noisy_s1", "av2-pit", "noisy", 1, 20, 1),
         ("onenorth_noisy_s1", "nuscenes-onenorth", "noisy", 1, 20, 1),
         ("holland_noisy_s1", "nuscenes-hollandvillage", "noisy", 1, 20, 1),
@@ -57,6 +60,8 @@ SETS = {
         ("lidar_noisy_s21", "synth-lidar", "noisy", 21, 35, 1),
         ("lidar_noisy_s22", "synth-lidar", "noisy", 22, 35, 1),
         ("lidar_hard_s23", "synth-lidar", "hard", 23, 30, 1),
+        ("lidar_noisy_s24", "synth-lidar", "noisy", 24, 35, 1),
+        ("lidar_hard_s25", "synth-lidar", "hard", 25, 30, 1),
     ],
 }
 PRESET = {"fast": "fast", "lidar": "lidar"}
@@ -142,7 +147,7 @@ def calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
                      for b in range(bins) if (idx == b).any()) / len(p))
 
 
-def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
+def out_of_fold(X, y, groups, l2: float, features=integrity.FEATURES) -> np.ndarray:
     """Logistic probabilities of each sample from a model fitted without its fold."""
     ug = sorted(set(groups))
     fold_of = {g: i % FOLDS for i, g in enumerate(ug)}
@@ -152,15 +157,15 @@ def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
     p = np.zeros(len(y))
     for f in range(FOLDS):
         tr, te = folds != f, folds == f
-        m = integrity.fit_model(X[tr], y[tr], l2=l2)
+        m = integrity.fit_model(X[tr], y[tr], l2=l2, features=features)
         p[te] = m.predict(X[te])
     return p
 
 
-def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
+def select_and_fit(X, y, groups, meta: dict, features=integrity.FEATURES) -> tuple[integrity.P2MModel, dict]:
     scores = {}
     for l2 in L2_GRID:
-        p = out_of_fold(X, y, groups, l2)
+        p = out_of_fold(X, y, groups, l2, features)
         scores[l2] = (calibration_error(p, y) + float(np.mean((p - y) ** 2)), p)
     l2 = min(scores, key=lambda k: scores[k][0])
     p_oof = scores[l2][1]
@@ -177,7 +182,8 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     report = {"l2": l2, "cv_logistic": {"ece": calibration_error(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
               "cv_isotonic": {"ece": calibration_error(p_iso, y), "brier": float(np.mean((p_iso - y) ** 2))},
               "isotonic": bool(use_iso)}
-    model = integrity.fit_model(X, y, l2=l2, isotonic=p_oof if use_iso else None, meta={**meta, "cv": report})
+    model = integrity.fit_model(X, y, l2=l2, features=features, isotonic=p_oof if use_iso else None,
+                                meta={**meta, "cv": report})
     return model, report
 
 

@@ -220,3 +220,64 @@ def test_localize_prints_accept_or_reject_at_the_preset_threshold(tmp_path, caps
         assert 0.0 <= b["p_2m"] < 1.0 and b["accept"] is (word == "ACCEPT")
         assert f"  {word}    p_2m {b['p_2m']:.3f}" in printed and "best hypothesis" in printed
         assert isinstance(b["hypotheses"], list) and (out / "composite.png").is_file()
+
+
+# -- far look-alikes and the latest frame ---------------------------------------------------
+@pytest.fixture(scope="module")
+def twin_junction(junction):
+    """The junction's window with its neighbourhood copied 170-230 m away: two identical places."""
+    pose, window, grid = junction
+    lay = window.layers.copy()
+    f = window.frame
+    r0, c0 = f.rowcol(np.array([[pose.x - 80.0, pose.y + 80.0]]))[0]  # north-west corner of the patch
+    n = int(round(160.0 / f.resolution))
+    H, W = f.shape
+    for dr, dc in ((460, 0), (-460, 0), (0, 460), (0, -460), (340, 0), (-340, 0), (0, 340), (0, -340)):
+        if 0 <= r0 + dr and r0 + dr + n <= H and 0 <= c0 + dc and c0 + dc + n <= W and 0 <= r0 and r0 + n <= H \
+                and 0 <= c0 and c0 + n <= W:
+            break
+    else:
+        pytest.fail("no room for the twin in the window")
+    lay[:, r0 + dr:r0 + dr + n, c0 + dc:c0 + dc + n] = lay[:, r0:r0 + n, c0:c0 + n]
+    # rows grow southwards, columns eastwards
+    twin = Pose2D(pose.x + dc * f.resolution, pose.y - dr * f.resolution, pose.yaw)
+    return pose, twin, MapRaster(lay, window.classes, f), grid
+
+
+def test_far_look_alike_the_fine_stage_never_aligned_caps_p_2m(twin_junction):
+    """top_k 1 aligns one block; the coarse candidates' twin, scored like the answer, ties it."""
+    pose, twin, window, grid = twin_junction
+    assert render_query(window, twin).layers.tobytes() == render_query(window, pose).layers.tobytes()
+    loc = Localizer(resolve("fast")[1])
+    assert loc.config.top_k == 1
+    r = loc.localize(SensorInput({}, {}, query=render_query(window, pose)), window, grid)
+    assert r.ok and len(r.aligned) == 1
+    answer, other = (pose, twin) if r.pose.distance(pose) < r.pose.distance(twin) else (twin, pose)
+    assert r.pose.distance(answer) < 1.0
+    feats = integrity.evidence(r, window).features
+    assert abs(feats["coarse_gap"]) <= integrity.TIE_GAP
+    assert r.p_2m <= 0.5 + 1e-9
+    assert any(h.pose.distance(other) < 2.0 for h in r.hypotheses), (other, r.hypotheses)
+
+
+def test_latest_frame_is_kept_and_its_disagreement_is_measured(junction):
+    """With history fused, ``latest`` is the current frame; scored at the answer it agrees
+    (latest_drop ~ 0); a current frame seen 30 m away does not, and p_2m falls."""
+    from dataclasses import replace as dc_replace
+
+    pose, window, grid = junction
+    q = render_query(window, pose)
+    loc = Localizer(resolve("fast", {"frames": 2})[1])
+    r = loc.localize(SensorInput({}, {}, query=q), window, grid, history=[(q, Pose2D(0.0, 0.0, 0.0))])
+    assert r.frames_used == 2 and r.latest is not None and r.pose.distance(pose) < 1.0
+    agree = integrity.evidence(r, window).features
+    assert abs(agree["latest_drop"]) < 0.05
+    moved = dc_replace(r, latest=render_query(window, Pose2D(pose.x + 30.0, pose.y, pose.yaw)))
+    disagree = integrity.evidence(moved, window).features
+    assert disagree["latest_drop"] > agree["latest_drop"] + 0.2
+    model = integrity.load_model(loc.config)
+    assert model.p(disagree) < model.p(agree)
+    # one frame: the latest frame is the query, so it agrees by definition
+    one = Localizer(resolve("fast")[1]).localize(SensorInput({}, {}, query=q), window, grid)
+    f1 = integrity.evidence(one, window).features
+    assert one.latest is None and f1["latest_drop"] == 0.0 and f1["latest_gap"] == f1["coarse_gap"]
