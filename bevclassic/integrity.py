@@ -15,7 +15,16 @@ truth:
   1 m/px within ``LOCAL_RADIUS_M`` of the answer, at the answer's heading and turned
   by 180 deg. A query that sees one straight road slides along it: the surface is
   flat along the heading (``slide_gap`` ~ 0, long ``along_m``) and the best placement
-  a few metres further along is a runner-up.
+  a few metres further along is a runner-up;
+* far look-alikes (:func:`_rival_features`): the best other coarse candidates that the
+  local surface does not cover (``COARSE_RIVALS``), each scored like the answer's local
+  peak within ``RIVAL_SEARCH_M`` of its coarse pose (``coarse_gap``). With ``top_k`` 1 the
+  fine stage aligns one block only, and a look-alike 100 m away that scores as well is
+  otherwise never seen;
+* the latest frame alone, when history frames were fused (``LocalizationResult.latest``):
+  its score at the answer against the fused query's (``latest_drop``) and against its own
+  score at the far look-alikes (``latest_gap``). With one frame it is the query itself
+  (``latest_drop`` 0, ``latest_gap`` = ``coarse_gap``).
 
 A :class:`P2MModel` (standardised features -> L2-regularised logistic regression,
 optionally followed by isotonic recalibration) maps the features to ``p_2m``. Its
@@ -76,9 +85,12 @@ FAR_M = 3.0
 #: a rival farther than this (or turned more than RIVAL_DEG) is a different answer
 RIVAL_M = 2.0
 RIVAL_DEG = 20.0
-#: coarse candidates scored as far rivals, the radius searched around each coarse pose and
-#: the heading step either side of it (the pyramid's fine stage steps 2.5 deg, 2 m/px)
+#: coarse candidates scored as far rivals (at most, and only within this coarse score of the
+#: best: the look-alikes found on the real maps were 0.01-0.04 below it), the radius searched
+#: around each coarse pose and the heading step either side of it (the pyramid's fine stage
+#: steps 2.5 deg, 2 m/px)
 COARSE_RIVALS = 3
+RIVAL_COARSE_GAP = 0.05
 RIVAL_SEARCH_M = 4.0
 RIVAL_YAW_STEP_DEG = 1.25
 #: hypotheses whose score is more than this below the answer's are not listed
@@ -182,11 +194,17 @@ def _peak_near(prep, window, x: float, y: float, yaws, radius_m: float) -> tuple
 def _coarse_rival_poses(result, pose: Pose2D) -> list[Pose2D]:
     """Coarse poses of the best other retrieval candidates that the local surface around the
     answer does not cover (farther than LOCAL_RADIUS_M, or turned other than ~0 / 180 deg),
-    at most COARSE_RIVALS: a look-alike elsewhere that the fine stage never aligned."""
+    at most COARSE_RIVALS, and only those whose coarse score is within RIVAL_COARSE_GAP of
+    the best: a look-alike elsewhere that the fine stage never aligned. A query whose coarse
+    answer stands out checks none (``coarse_gap`` stays at its MISSING value)."""
     out: list[Pose2D] = []
-    for c in result.retrieval.candidates if result.retrieval is not None else ():
+    cands = result.retrieval.candidates if result.retrieval is not None else ()
+    top = max((float(c.score) for c in cands), default=0.0)
+    for c in cands:
         if len(out) >= COARSE_RIVALS:
             break
+        if float(c.score) < top - RIVAL_COARSE_GAP:
+            break  # candidates come best first: the rest scored even lower
         q = c.pose
         if q is None or not all(math.isfinite(v) for v in (q.x, q.y, q.yaw)):
             continue
