@@ -2,13 +2,14 @@
 
 Reproduce (the lead re-runs this after any change of the fine stage)::
 
-    PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family fast lidar
+    BEVCLASSIC_DATA=/work/shared/data PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family fast lidar --workers 2
 
 Tuning data (seeds < 100 only; eval/bench_trust.py reports on seeds >= 100):
 
-* ``fast``: synthetic towns, levels clean / noisy / hard, one frame, and noisy with 4
-  frames; ground-truth queries on the real maps (``eval/bench_realmaps.py``'s MAPS,
-  built by ``bevclassic.builders.build_from_map``), noisy and hard; preset ``fast``.
+* ``fast``: synthetic towns, levels clean / noisy / hard, one frame, and noisy / hard with
+  4 and 8 frames (the latest-frame features); ground-truth queries on the real maps
+  (``eval/bench_realmaps.py``'s MAPS, built by ``bevclassic.builders.build_from_map``),
+  noisy and hard; preset ``fast``.
 * ``lidar``: synthetic towns with simulated lidar, noisy and hard; preset ``lidar``.
 
 Each sample is localized with ``calibration=none``; :func:`bevclassic.integrity.evidence`
@@ -188,11 +189,16 @@ def select_and_fit(X, y, groups, meta: dict, features=integrity.FEATURES) -> tup
 
 
 def ablation(tables, fam: str) -> None:
-    """Out-of-fold ECE / Brier / coverage and precision at 0.9: all features vs the level-0 ratio."""
+    """Out-of-fold ECE / Brier / coverage and precision at 0.9 / poses > 10 m off at p >= 0.9 and
+    the highest p_2m of a pose > 10 m off: all features, all but session 6's, the level-0 ratio."""
     X = np.array([r for t in tables for r in t["rows"]], float)
     y = (np.array([e for t in tables for e in t["errors_m"]]) <= 2.0).astype(float)
     groups = [t["set"] for t in tables for _ in t["rows"]]
+    new = ("coarse_gap", "latest_drop", "latest_gap")  # session 6: far look-alikes, the latest frame
+    err = np.array([e for t in tables for e in t["errors_m"]])
     for name, cols in (("all", list(range(len(integrity.FEATURES)))),
+                       ("without far look-alikes / latest frame",
+                        [i for i, f in enumerate(integrity.FEATURES) if f not in new]),
                        ("level-0 ratio only", [integrity.FEATURES.index("level0_margin")])):
         feats = [integrity.FEATURES[i] for i in cols]
         ug = sorted(set(groups))
@@ -205,7 +211,8 @@ def ablation(tables, fam: str) -> None:
         sel = p >= 0.9
         prec = f"{100 * y[sel].mean():.1f} %" if sel.any() else "-"
         print(f"| {fam} | {name} | {calibration_error(p, y):.3f} | {np.mean((p - y) ** 2):.3f} | "
-              f"{100 * sel.mean():.0f} % | {prec} |", flush=True)
+              f"{100 * sel.mean():.0f} % | {prec} | {int((sel & (err > 10)).sum())} | "
+              f"{p[err > 10].max() if (err > 10).any() else float('nan'):.3f} |", flush=True)
 
 
 def _code_hash() -> str:
