@@ -30,10 +30,11 @@ import _common
 
 REPO = _common.REPO
 
-#: name -> (kind, level, seeds, samples per seed, preset)
+#: name -> (kind, level, seeds, samples per seed, preset[, frames fused])
 SETS = {
     "synthetic noisy": ("synth", "noisy", (102, 105), 60, "fast"),
     "synthetic hard": ("synth", "hard", (103, 104), 50, "fast"),
+    "synthetic hard, 4 frames": ("synth", "hard", (106,), 50, "fast", 4),
     "real-map noisy": ("realmaps", "noisy", (101,), 30, "fast"),
     "lidar (simulated) noisy": ("synth-lidar", "noisy", (121,), 30, "lidar"),
     "fusion (simulated) noisy": ("synth-fusion", "noisy", (122,), 10, "fusion"),
@@ -42,14 +43,14 @@ SETS = {
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 
 
-def datasets(kind: str, level: str, seeds, samples: int, data: Path, work: Path) -> list[Path]:
+def datasets(kind: str, level: str, seeds, samples: int, data: Path, work: Path, frames: int = 1) -> list[Path]:
     from bevclassic.dataset import Dataset
 
     out = []
     jobs = [(m, s) for m in (REAL_MAPS if kind == "realmaps" else (kind,)) for s in seeds]
     for m, seed in jobs:
         assert seed >= 100, "reporting seeds are >= 100"
-        d = work / "data" / f"{m}_{level}_s{seed}_n{samples}"
+        d = work / "data" / (f"{m}_{level}_s{seed}_n{samples}" + (f"_f{frames}" if frames > 1 else ""))
         out.append(d)
         if (d / "samples.jsonl").is_file():
             try:
@@ -61,7 +62,8 @@ def datasets(kind: str, level: str, seeds, samples: int, data: Path, work: Path)
             from bevclassic.synth import write_dataset
 
             sensors = {"synth": (), "synth-lidar": ("lidar",), "synth-fusion": ("lidar", "camera")}[kind]
-            write_dataset(d, seed=seed, samples=samples, level=level, sensors=sensors, overwrite=True)
+            write_dataset(d, seed=seed, samples=samples, level=level, sensors=sensors, frames=frames,
+                          overwrite=True)
         elif kind == "av2":
             from bevclassic.builders import build_av2
 
@@ -84,10 +86,11 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
     from bevclassic.metrics import integrity, score_sample
     from bevclassic.presets import resolve
 
-    kind, level, seeds, samples, preset = spec
-    label, cfg = resolve(preset)
+    kind, level, seeds, samples, preset, *rest = spec
+    frames = rest[0] if rest else 1
+    label, cfg = resolve(preset, {"frames": frames} if frames > 1 else None)
     scores, hyps, cpu, cpu_int = [], [], [], []
-    for d in datasets(kind, level, seeds, samples, data, work):
+    for d in datasets(kind, level, seeds, samples, data, work, frames):
         run = evaluate(d, work / "runs" / f"{d.name}_{preset}", cfg, label=label, plots=False)
         ds = Dataset(d)
         preds = read_predictions(Path(run.out) / "predictions.jsonl")
@@ -110,18 +113,21 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
             "cpu_ms": 1000 * sum(cpu) / max(len(cpu), 1), "integrity_ms": 1000 * sum(cpu_int) / max(len(cpu_int), 1)}
 
 
-def cost(data: Path, work: Path, n: int = 30) -> dict:
-    """CPU of p_2m (features + model + hypotheses) against the rest of the query, one process."""
+def cost(data: Path, work: Path, n: int = 30, name: str = "synthetic noisy") -> dict:
+    """CPU of p_2m (features + model + hypotheses) against the rest of the query, one process,
+    on the first ``n`` samples of the first dataset of set ``name``."""
     from bevclassic import integrity
     from bevclassic.dataset import Dataset
     from bevclassic.localizer import Localizer, LocalizerConfig
     from bevclassic.presets import resolve
 
-    d = datasets("synth", "noisy", (102,), SETS["synthetic noisy"][3], data, work)[0]
+    kind, level, seeds, samples, preset, *rest = SETS[name]
+    frames = rest[0] if rest else 1
+    d = datasets(kind, level, seeds[:1], samples, data, work, frames)[0]
     ds = Dataset(d)
-    _, cfg = resolve("fast", {"calibration": "none"})
+    _, cfg = resolve(preset, {"calibration": "none", "frames": frames})
     loc = Localizer(cfg)
-    full = LocalizerConfig.from_mapping(resolve("fast")[1])
+    full = LocalizerConfig.from_mapping(resolve(preset, {"frames": frames})[1])
     base = extra = 0.0
     for s in ds.samples[:n]:
         t0 = time.process_time()
@@ -133,7 +139,8 @@ def cost(data: Path, work: Path, n: int = 30) -> dict:
         t3 = time.process_time()
         base += t1 - t0
         extra += t3 - t2
-    return {"n": n, "query_ms": 1000 * base / n, "p2m_ms": 1000 * extra / n, "ratio": extra / base}
+    return {"n": n, "query_ms": 1000 * base / n, "p2m_ms": 1000 * extra / n, "ratio": extra / base,
+            "set": name, "seed": seeds[0]}
 
 
 def main(argv=None) -> int:
@@ -153,7 +160,7 @@ def main(argv=None) -> int:
         r = run_set(name, SETS[name], data, work)
         rows.append(r)
         print(json.dumps({k: v for k, v in r.items() if k != "integrity"}), flush=True)
-    c = cost(data, work) if not args.skip_cost else None
+    costs = [] if args.skip_cost else [cost(data, work), cost(data, work, 20, "synthetic hard, 4 frames")]
     tables = {}
     for fam in ("fast", "lidar"):
         p = REPO / "bevclassic" / "calibration" / f"{fam}.json"
@@ -183,8 +190,8 @@ def main(argv=None) -> int:
              _common.Column("hypotheses/sample", "mean_hypotheses", ".2f")]
     lines += _common.markdown_table(cols, rows)
     lines += ["", "## Cost", ""]
-    if c is not None:
-        lines += [f"CPU (time.process_time, one process, first {c['n']} samples of synthetic noisy seed 102): the "
+    for c in costs:
+        lines += [f"CPU (time.process_time, one process, first {c['n']} samples of {c['set']} seed {c['seed']}): the "
                   f"query without p_2m {c['query_ms']:.0f} ms, p_2m (features, local surface, model, hypotheses) "
                   f"{c['p2m_ms']:.1f} ms = {100 * c['ratio']:.1f} % of it.", ""]
     lines += ["Per-set CPU ms per query (whole query, from predictions' cpu_s) and the integrity stage's wall ms:", ""]
