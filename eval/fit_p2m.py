@@ -2,13 +2,14 @@
 
 Reproduce (the lead re-runs this after any change of the fine stage)::
 
-    PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family fast lidar
+    BEVCLASSIC_DATA=/work/shared/data PYTHONPATH=. .venv/bin/python eval/fit_p2m.py --family fast lidar --workers 2
 
 Tuning data (seeds < 100 only; eval/bench_trust.py reports on seeds >= 100):
 
-* ``fast``: synthetic towns, levels clean / noisy / hard, one frame, and noisy with 4
-  frames; ground-truth queries on the real maps (``eval/bench_realmaps.py``'s MAPS,
-  built by ``bevclassic.builders.build_from_map``), noisy and hard; preset ``fast``.
+* ``fast``: synthetic towns, levels clean / noisy / hard, one frame, and noisy / hard with
+  4 and 8 frames (the latest-frame features); ground-truth queries on the real maps
+  (``eval/bench_realmaps.py``'s MAPS, built by ``bevclassic.builders.build_from_map``),
+  noisy and hard; preset ``fast``.
 * ``lidar``: synthetic towns with simulated lidar, noisy and hard; preset ``lidar``.
 
 Each sample is localized with ``calibration=none``; :func:`bevclassic.integrity.evidence`
@@ -44,6 +45,9 @@ SETS = {
         ("synth_hard_s14", "synth", "hard", 14, 40, 1),
         ("synth_hard_s15", "synth", "hard", 15, 25, 1),
         ("synth_noisy_f4_s16", "synth", "noisy", 16, 25, 4),
+        ("synth_hard_f4_s17", "synth", "hard", 17, 30, 4),
+        ("synth_noisy_f8_s18", "synth", "noisy", 18, 30, 8),
+        ("synth_hard_f8_s19", "synth", "hard", 19, 30, 8),
         ("av2_noisy_s1", "av2-pit", "noisy", 1, 20, 1),
         ("onenorth_noisy_s1", "nuscenes-onenorth", "noisy", 1, 20, 1),
         ("holland_noisy_s1", "nuscenes-hollandvillage", "noisy", 1, 20, 1),
@@ -57,6 +61,8 @@ SETS = {
         ("lidar_noisy_s21", "synth-lidar", "noisy", 21, 35, 1),
         ("lidar_noisy_s22", "synth-lidar", "noisy", 22, 35, 1),
         ("lidar_hard_s23", "synth-lidar", "hard", 23, 30, 1),
+        ("lidar_noisy_s24", "synth-lidar", "noisy", 24, 35, 1),
+        ("lidar_hard_s25", "synth-lidar", "hard", 25, 30, 1),
     ],
 }
 PRESET = {"fast": "fast", "lidar": "lidar"}
@@ -142,7 +148,7 @@ def calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
                      for b in range(bins) if (idx == b).any()) / len(p))
 
 
-def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
+def out_of_fold(X, y, groups, l2: float, features=integrity.FEATURES) -> np.ndarray:
     """Logistic probabilities of each sample from a model fitted without its fold."""
     ug = sorted(set(groups))
     fold_of = {g: i % FOLDS for i, g in enumerate(ug)}
@@ -152,15 +158,15 @@ def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
     p = np.zeros(len(y))
     for f in range(FOLDS):
         tr, te = folds != f, folds == f
-        m = integrity.fit_model(X[tr], y[tr], l2=l2)
+        m = integrity.fit_model(X[tr], y[tr], l2=l2, features=features)
         p[te] = m.predict(X[te])
     return p
 
 
-def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
+def select_and_fit(X, y, groups, meta: dict, features=integrity.FEATURES) -> tuple[integrity.P2MModel, dict]:
     scores = {}
     for l2 in L2_GRID:
-        p = out_of_fold(X, y, groups, l2)
+        p = out_of_fold(X, y, groups, l2, features)
         scores[l2] = (calibration_error(p, y) + float(np.mean((p - y) ** 2)), p)
     l2 = min(scores, key=lambda k: scores[k][0])
     p_oof = scores[l2][1]
@@ -177,16 +183,22 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     report = {"l2": l2, "cv_logistic": {"ece": calibration_error(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
               "cv_isotonic": {"ece": calibration_error(p_iso, y), "brier": float(np.mean((p_iso - y) ** 2))},
               "isotonic": bool(use_iso)}
-    model = integrity.fit_model(X, y, l2=l2, isotonic=p_oof if use_iso else None, meta={**meta, "cv": report})
+    model = integrity.fit_model(X, y, l2=l2, features=features, isotonic=p_oof if use_iso else None,
+                                meta={**meta, "cv": report})
     return model, report
 
 
 def ablation(tables, fam: str) -> None:
-    """Out-of-fold ECE / Brier / coverage and precision at 0.9: all features vs the level-0 ratio."""
+    """Out-of-fold ECE / Brier / coverage and precision at 0.9 / poses > 10 m off at p >= 0.9 and
+    the highest p_2m of a pose > 10 m off: all features, all but session 6's, the level-0 ratio."""
     X = np.array([r for t in tables for r in t["rows"]], float)
     y = (np.array([e for t in tables for e in t["errors_m"]]) <= 2.0).astype(float)
     groups = [t["set"] for t in tables for _ in t["rows"]]
+    new = ("coarse_gap", "latest_drop", "latest_gap")  # session 6: far look-alikes, the latest frame
+    err = np.array([e for t in tables for e in t["errors_m"]])
     for name, cols in (("all", list(range(len(integrity.FEATURES)))),
+                       ("without far look-alikes / latest frame",
+                        [i for i, f in enumerate(integrity.FEATURES) if f not in new]),
                        ("level-0 ratio only", [integrity.FEATURES.index("level0_margin")])):
         feats = [integrity.FEATURES[i] for i in cols]
         ug = sorted(set(groups))
@@ -199,7 +211,8 @@ def ablation(tables, fam: str) -> None:
         sel = p >= 0.9
         prec = f"{100 * y[sel].mean():.1f} %" if sel.any() else "-"
         print(f"| {fam} | {name} | {calibration_error(p, y):.3f} | {np.mean((p - y) ** 2):.3f} | "
-              f"{100 * sel.mean():.0f} % | {prec} |", flush=True)
+              f"{100 * sel.mean():.0f} % | {prec} | {int((sel & (err > 10)).sum())} | "
+              f"{p[err > 10].max() if (err > 10).any() else float('nan'):.3f} |", flush=True)
 
 
 def _code_hash() -> str:
