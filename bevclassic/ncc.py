@@ -387,24 +387,29 @@ def joint_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> np
     return _finish(num, q_energy, n, var)
 
 
-def _centred(templates: np.ndarray, masks: np.ndarray):
+def _centred(templates: np.ndarray, masks: np.ndarray, alone: bool = False):
     """(qz (K, C, h, w), query energy (K,), mask sizes (K,)): the templates centred
-    on their mean under the mask, zero outside it."""
+    on their mean under the mask, zero outside it. ``alone``: each energy summed as for its
+    template alone (numpy sums a (1, C, h, w) block in another order than a row of a batch)."""
     k = templates.shape[0]
     n = masks.reshape(k, -1).sum(axis=1)
     n_safe = np.maximum(n, 1.0)
     means = (templates * masks[:, None]).sum(axis=(2, 3)) / n_safe[:, None]
     qz = (templates - means[:, :, None, None]) * masks[:, None]
-    q_energy = (qz * qz).sum(axis=(1, 2, 3))
+    if alone:
+        q_energy = np.concatenate([(z * z).sum(axis=(1, 2, 3)) for z in np.split(qz, k)])
+    else:
+        q_energy = (qz * qz).sum(axis=(1, 2, 3))
     return qz, q_energy, n
 
 
-def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray):
-    """(num (K, oh, ow), query energy (K,), mask sizes (K,)) of the masked NCC."""
+def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray, alone: bool = False):
+    """(num (K, oh, ow), query energy (K,), mask sizes (K,)) of the masked NCC (``alone``:
+    as :func:`_centred`)."""
     k = templates.shape[0]
     oh, ow = spec.out_shape
     th, tw = spec.template_shape
-    qz, q_energy, n = _centred(templates, masks)
+    qz, q_energy, n = _centred(templates, masks, alone)
     live = live_channels(qz)
     fq = padded_rfft2(qz[:, live], spec.fft_shape)
     num = irfft2_head(channel_sum(fq, spec.f_layers, live, conj=True), spec.fft_shape, (oh, ow))
@@ -443,20 +448,24 @@ def _finish(num, q_energy, n, var) -> np.ndarray:
 def map_variance(spec: MapSpectrum, mask: np.ndarray) -> np.ndarray:
     """The map's multi-class variance under ``mask`` (h, w) at every placement, (oh, ow).
 
-    Summed over the mask's pixels and classes, as the denominator of :func:`joint_ncc`.
+    Summed over the mask's pixels and classes, as the denominator of :func:`joint_ncc`. A
+    stack of masks (K, h, w) gives (K, oh, ow) in one batch of FFTs, each surface the same
+    bits as its mask alone (pocketfft transforms each line of a batch as it would alone).
     """
+    masks = np.asarray(mask, np.float32)
+    if masks.ndim == 2:
+        return map_variance(spec, masks[None])[0]
+    k = masks.shape[0]
     oh, ow = spec.out_shape
-    th, tw = spec.template_shape
-    padded = np.zeros(spec.fft_shape, np.float32)
-    padded[:th, :tw] = mask
-    fm = np.conj(sfft.rfft2(padded, workers=1))
+    # padded one axis at a time: the same bits as ``rfft2`` of the zero-padded mask
+    fm = template_spectrum(masks, spec.fft_shape)
     c = spec.f_layers.shape[0]
-    spectra = np.empty((c + 1,) + fm.shape, fm.dtype)
-    spectra[:c] = fm[None] * spec.f_layers
-    spectra[c] = fm * spec.f_sq
+    spectra = np.empty((k, c + 1) + fm.shape[1:], fm.dtype)
+    spectra[:, :c] = fm[:, None] * spec.f_layers[None]
+    spectra[:, c] = fm * spec.f_sq
     sums = irfft2_head(spectra, spec.fft_shape, (oh, ow))
-    n = max(float(mask.sum()), 1.0)
-    return sums[c] - (sums[:c] * sums[:c]).sum(axis=0) / n
+    n = np.maximum(masks.sum(axis=(1, 2)), np.float32(1.0))[:, None, None]
+    return sums[:, c] - (sums[:, :c] * sums[:, :c]).sum(axis=1) / n
 
 
 def joint_ncc_shared_var(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray,
@@ -514,7 +523,8 @@ class GroupedMapSpectrum:
         self.out_shape = self.specs[0].out_shape
 
     def variance(self, mask: np.ndarray) -> np.ndarray:
-        """The map's variance under ``mask`` (h, w), each group under its own mask, (oh, ow)."""
+        """The map's variance under ``mask`` (h, w), each group under its own mask, (oh, ow);
+        under each of a stack of masks (K, h, w), (K, oh, ow)."""
         return map_variance(self.specs[0], mask) + map_variance(self.specs[1], mask * self.disc)
 
     def ncc(self, templates: np.ndarray, masks: np.ndarray, var: np.ndarray) -> np.ndarray:
@@ -522,3 +532,12 @@ class GroupedMapSpectrum:
         num_a, qe_a, n = _numerator(self.specs[0], templates[:, self.area], masks)
         num_m, qe_m, _ = _numerator(self.specs[1], templates[:, self.mark], masks * self.disc[None])
         return _finish(num_a + num_m, qe_a + qe_m, n, var[None])
+
+    def ncc_each(self, templates: np.ndarray, masks: np.ndarray) -> np.ndarray:
+        """(K, oh, ow) joint NCC of each template under its own mask's :meth:`variance`, in one
+        batch of FFTs: the same bits as :meth:`ncc` of one template at a time (headings far
+        apart, whose masks differ)."""
+        var = self.variance(masks)
+        num_a, qe_a, n = _numerator(self.specs[0], templates[:, self.area], masks, alone=True)
+        num_m, qe_m, _ = _numerator(self.specs[1], templates[:, self.mark], masks * self.disc[None], alone=True)
+        return _finish(num_a + num_m, qe_a + qe_m, n, var)

@@ -24,7 +24,7 @@ from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
-           "rotated_canvas_frame", "valid_radius_m", "rotate_query", "rotate_queries", "area_resize", "query_to_window_transform",
+           "rotated_canvas_frame", "valid_radius_m", "rotate_query", "rotate_queries", "rotate_masks", "area_resize", "query_to_window_transform",
            "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
 
 
@@ -234,6 +234,16 @@ def rotate_queries(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaws
         if stack[k].any():  # a class the query never saw stays 0
             np.divide(out[:, k], v_safe, out=lay[:, k], where=inside)
     return lay, mask
+
+
+def rotate_masks(valid: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame) -> np.ndarray:
+    """The (R, D, D) masks of :func:`rotate_queries` alone: its warps are one channel each, so
+    the validity's warp is the same without the class layers'."""
+    from ..geometry import rotated_stack
+
+    out = rotated_stack(np.asarray(valid, np.float32)[None], yaws, dst_pixel_from_world=canvas.pixel_from_world(),
+                        src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
+    return (out[:, 0] > 0.5).astype(np.float32)
 
 
 def query_to_window_transform(query: BEVRaster, window: MapRaster, pose: Pose2D) -> np.ndarray:

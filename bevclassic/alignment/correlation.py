@@ -62,7 +62,7 @@ from ..stages import Alignment, Candidate
 from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc, joint_ncc_centre_var
 from ..retrieval._common import parabola, peak_offset
 from ._search import (SearchRegion, canvas_ncc, common_classes, map_canvas, query_at, query_to_window_transform,
-                      rotate_queries, rotated_canvas_frame, search_region, seed_headings,
+                      rotate_masks, rotate_queries, rotated_canvas_frame, search_region, seed_headings,
                       valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
@@ -163,8 +163,7 @@ def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int,
         t, m = _templates(level, yaws[s:s + batch])
         if var is None and centre is None and isinstance(spec, GroupedMapSpectrum):
             # level 0 sweeps headings tens of degrees apart: the variance of each under its own mask
-            out.append(np.concatenate([spec.ncc(t[k:k + 1], m[k:k + 1], spec.variance(m[k]))
-                                       for k in range(len(t))]))
+            out.append(spec.ncc_each(t, m))
         elif var is not None:  # one variance surface (a MapSpectrum or a GroupedMapSpectrum)
             out.append(spec.ncc(t, m, var))
         elif centre is not None:
@@ -397,8 +396,7 @@ def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_d
         centre = (oh // 2, ow // 2)
     elif variance == "shared":
         # the headings swept here differ by a fraction of a degree: one variance surface
-        mask = _templates(level, np.radians([yaw_deg]))[1][0]
-        var = spec.variance(mask)
+        var = spec.variance(rotate_masks(level.valid, level.qframe, np.radians([yaw_deg]), level.canvas)[0])
     for _attempt in range(2):
         yaws = np.round(center + step * np.arange(-n, n + 1), 6)
         todo = np.array([y for y in yaws if y not in cache])

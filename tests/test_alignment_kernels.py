@@ -1,0 +1,104 @@
+"""The aligner's batched kernels give, bit for bit, what the one-heading-at-a-time path gave."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.fft as sfft
+
+from bevclassic.geometry import EgoFrame
+from bevclassic.ncc import GroupedMapSpectrum, MapSpectrum, irfft2_head, map_variance
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    assert a.dtype == np.float32
+    return a.view(np.uint32)
+
+
+def _variance_by_rfft2(spec: MapSpectrum, mask: np.ndarray) -> np.ndarray:
+    """map_variance as it was: one mask, zero-padded by hand and transformed by ``rfft2``."""
+    oh, ow = spec.out_shape
+    th, tw = spec.template_shape
+    padded = np.zeros(spec.fft_shape, np.float32)
+    padded[:th, :tw] = mask
+    fm = np.conj(sfft.rfft2(padded, workers=1))
+    c = spec.f_layers.shape[0]
+    spectra = np.empty((c + 1,) + fm.shape, fm.dtype)
+    spectra[:c] = fm[None] * spec.f_layers
+    spectra[c] = fm * spec.f_sq
+    sums = irfft2_head(spectra, spec.fft_shape, (oh, ow))
+    return sums[c] - (sums[:c] * sums[:c]).sum(axis=0) / max(float(mask.sum()), 1.0)
+
+
+AT_ROW, AT_COL = 13, 7
+
+
+def _scene(seed: int, k: int, size: int = 61, th: int = 40):
+    """Class-weighted binary map layers, k disc masks with holes (headings apart), templates on
+    them with one class never seen, and a marking reach disc."""
+    rng = np.random.default_rng(seed)
+    layers = (rng.random((5, size, size)) < 0.3).astype(np.float32)
+    layers[3:] *= np.float32(math.sqrt(10.0))  # the weighted marking classes
+    yy, xx = np.mgrid[:th, :th]
+    r = np.hypot(yy + 0.5 - th / 2, xx + 0.5 - th / 2)
+    masks = np.stack([((r < th / 2) & (rng.random((th, th)) < 0.85)).astype(np.float32) for _ in range(k)])
+    # the query: the map at (AT_ROW, AT_COL) under each mask, one marking class never seen
+    # (its FFTs are skipped)
+    t = layers[None, :, AT_ROW:AT_ROW + th, AT_COL:AT_COL + th] * masks[:, None]
+    t[:, 4] = 0.0
+    disc = (r <= th / 3).astype(np.float32)
+    return layers, masks, t, (np.array([3, 4]), disc)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_map_variance_of_a_mask_stack_equals_each_mask_alone(seed):
+    layers, masks, _t, _marking = _scene(seed, 7)
+    spec = MapSpectrum(layers, masks.shape[1:])
+    got = map_variance(spec, masks)
+    assert got.shape == (7,) + spec.out_shape
+    for k in range(len(masks)):
+        ref = _variance_by_rfft2(spec, masks[k])
+        assert np.array_equal(_bits(got[k]), _bits(ref))
+        assert np.array_equal(_bits(map_variance(spec, masks[k])), _bits(ref))
+    # and it is the variance: summed over the classes and the mask's pixels at a placement
+    i, j = 5, 17
+    sel = masks[2] > 0
+    p = layers[:, i:i + masks.shape[1], j:j + masks.shape[2]][:, sel]
+    assert got[2, i, j] == pytest.approx(((p - p.mean(axis=1, keepdims=True)) ** 2).sum(), rel=1e-4)
+
+
+@pytest.mark.parametrize("seed,k", [(0, 1), (1, 5), (2, 12)])
+def test_grouped_ncc_each_equals_one_heading_at_a_time(seed, k):
+    layers, masks, t, marking = _scene(seed, k)
+    spec = GroupedMapSpectrum(layers, masks.shape[1:], marking)
+    got = spec.ncc_each(t, masks)
+    # the level-0 path before batching: one template, its own variance (by rfft2), at a time
+    ref = []
+    for i in range(k):
+        var = (_variance_by_rfft2(spec.specs[0], masks[i])
+               + _variance_by_rfft2(spec.specs[1], masks[i] * marking[1]))
+        ref.append(spec.ncc(t[i:i + 1], masks[i:i + 1], var))
+    ref = np.concatenate(ref)
+    assert got.shape == ref.shape == (k,) + spec.out_shape
+    assert np.array_equal(_bits(got), _bits(ref))
+    for i in range(k):  # the query's own placement is each surface's peak
+        assert np.unravel_index(int(np.argmax(got[i])), got[i].shape) == (AT_ROW, AT_COL)
+        assert 0.6 < got[i, AT_ROW, AT_COL] < 1.0  # the never-seen class still counts in the variance
+
+
+def test_rotate_masks_equals_the_masks_of_rotate_queries():
+    from bevclassic.alignment._search import rotate_masks, rotate_queries, rotated_canvas_frame
+
+    rng = np.random.default_rng(4)
+    qframe = EgoFrame((50, 50), 1.0)
+    valid = (rng.random((50, 50)) < 0.7).astype(np.float32)
+    layers = rng.random((3, 50, 50)).astype(np.float32)
+    layers[1] = 0.0
+    canvas = rotated_canvas_frame(qframe, 36.0)
+    yaws = np.radians([0.0, 17.5, 93.0, 211.0])
+    _lay, ref = rotate_queries(layers, valid, qframe, yaws, canvas)
+    got = rotate_masks(valid, qframe, yaws, canvas)
+    assert got.shape == ref.shape and got.dtype == ref.dtype
+    assert 0.2 < ref.mean() < 0.9 and not np.array_equal(got[0], got[2])  # turned, not empty
+    assert np.array_equal(got, ref)
