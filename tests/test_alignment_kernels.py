@@ -102,3 +102,29 @@ def test_rotate_masks_equals_the_masks_of_rotate_queries():
     assert got.shape == ref.shape and got.dtype == ref.dtype
     assert 0.2 < ref.mean() < 0.9 and not np.array_equal(got[0], got[2])  # turned, not empty
     assert np.array_equal(got, ref)
+
+
+def test_rotate_queries_layers_are_the_masked_quotients():
+    """Each turned class is the turned (layer * valid) over the turned valid, inside the mask, 0
+    outside it and for a class the query never saw: the masked divide it replaced, bit for bit."""
+    from bevclassic.alignment._search import rotate_queries, rotated_canvas_frame
+    from bevclassic.geometry import rotated_stack
+
+    rng = np.random.default_rng(5)
+    qframe = EgoFrame((50, 50), 1.0)
+    valid = (rng.random((50, 50)) < 0.7).astype(np.float32)
+    layers = rng.random((3, 50, 50)).astype(np.float32) * np.float32(math.sqrt(10.0))
+    layers[1] = 0.0
+    canvas = rotated_canvas_frame(qframe, 36.0)
+    yaws = np.radians([0.0, 17.5, 93.0])
+    lay, mask = rotate_queries(layers, valid, qframe, yaws, canvas)
+    out = rotated_stack(np.concatenate([layers * valid[None], valid[None]]), yaws,
+                        dst_pixel_from_world=canvas.pixel_from_world(),
+                        src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
+    v = out[:, -1]
+    ref = np.zeros_like(lay)
+    for k in (0, 2):
+        np.divide(out[:, k], np.maximum(v, np.float32(1e-6)), out=ref[:, k], where=v > 0.5)
+    assert np.array_equal(mask, (v > 0.5).astype(np.float32))
+    assert np.array_equal(_bits(lay), _bits(ref))
+    assert not lay[:, 1].any() and lay[:, 0].max() > 1.0

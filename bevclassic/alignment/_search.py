@@ -227,12 +227,14 @@ def rotate_queries(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaws
                         src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
     v = out[:, -1]
     mask = (v > 0.5).astype(np.float32)
-    inside = mask > 0
     v_safe = np.maximum(v, np.float32(1e-6))
     lay = np.zeros((len(out), len(layers)) + out.shape[2:], np.float32)
     for k in range(len(layers)):
         if stack[k].any():  # a class the query never saw stays 0
-            np.divide(out[:, k], v_safe, out=lay[:, k], where=inside)
+            # divided everywhere, then zeroed outside the mask: the same quotients as a masked
+            # ``np.divide(where=)``, which runs element by element, ten times slower
+            np.divide(out[:, k], v_safe, out=lay[:, k])
+            lay[:, k] *= mask
     return lay, mask
 
 
