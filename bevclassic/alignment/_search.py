@@ -173,7 +173,7 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
         means = (layers[:, inside].mean(axis=1) if np.any(inside)
                  else np.zeros(len(classes), np.float32))
         layers = layers + (1.0 - known)[None] * means[:, None, None]
-    return layers.astype(np.float32), known > 0.5, frame
+    return layers.astype(np.float32, copy=False), known > 0.5, frame  # a fresh array already
 
 
 def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
