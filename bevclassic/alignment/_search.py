@@ -24,7 +24,7 @@ from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
-           "rotated_canvas_frame", "valid_radius_m", "rotate_query", "rotate_queries", "area_resize", "query_to_window_transform",
+           "rotated_canvas_frame", "valid_radius_m", "rotate_query", "rotate_queries", "rotate_masks", "area_resize", "query_to_window_transform",
            "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
 
 
@@ -173,7 +173,7 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
         means = (layers[:, inside].mean(axis=1) if np.any(inside)
                  else np.zeros(len(classes), np.float32))
         layers = layers + (1.0 - known)[None] * means[:, None, None]
-    return layers.astype(np.float32), known > 0.5, frame
+    return layers.astype(np.float32, copy=False), known > 0.5, frame  # a fresh array already
 
 
 def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
@@ -227,13 +227,25 @@ def rotate_queries(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaws
                         src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
     v = out[:, -1]
     mask = (v > 0.5).astype(np.float32)
-    inside = mask > 0
     v_safe = np.maximum(v, np.float32(1e-6))
     lay = np.zeros((len(out), len(layers)) + out.shape[2:], np.float32)
     for k in range(len(layers)):
         if stack[k].any():  # a class the query never saw stays 0
-            np.divide(out[:, k], v_safe, out=lay[:, k], where=inside)
+            # divided everywhere, then zeroed outside the mask: the same quotients as a masked
+            # ``np.divide(where=)``, which runs element by element, ten times slower
+            np.divide(out[:, k], v_safe, out=lay[:, k])
+            lay[:, k] *= mask
     return lay, mask
+
+
+def rotate_masks(valid: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame) -> np.ndarray:
+    """The (R, D, D) masks of :func:`rotate_queries` alone: its warps are one channel each, so
+    the validity's warp is the same without the class layers'."""
+    from ..geometry import rotated_stack
+
+    out = rotated_stack(np.asarray(valid, np.float32)[None], yaws, dst_pixel_from_world=canvas.pixel_from_world(),
+                        src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
+    return (out[:, 0] > 0.5).astype(np.float32)
 
 
 def query_to_window_transform(query: BEVRaster, window: MapRaster, pose: Pose2D) -> np.ndarray:
