@@ -2,8 +2,9 @@
 
 Each tree localizes the same samples with the same preset in its own subprocess
 (``PYTHONPATH`` = the tree), one core (OpenCV and BLAS threads off), and the localizer's
-stage clock is ``time.process_time`` instead of the wall clock, so ``segment``,
-``prepare``, ``retrieve``, ``align`` and ``total`` are CPU seconds of this process. The
+stage clock is ``time.process_time`` instead of the wall clock, so ``segment``, ``fuse``,
+``prepare``, ``retrieve``, ``align``, ``integrity`` (p_2m and hypotheses) and ``total`` are
+CPU seconds of this process; ``total`` is their sum, so it is everything the query costs. The
 trees run one after the other, the baseline first, in chunks of ``--chunk`` samples
 alternating between the trees, so a drift of the machine's load hits both alike.
 The one-time build of a map's index (this tree) is reported separately.
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-STAGES = ("segment", "prepare", "retrieve", "align", "total")
+STAGES = ("segment", "fuse", "prepare", "retrieve", "align", "integrity", "total")
 
 
 def _worker(dataset: str, ids: list[str], preset: str) -> list[dict]:
@@ -76,8 +77,8 @@ def _run_tree(tree: str, dataset: str, ids: list[str], preset: str) -> list[dict
 def _summary(recs: list[dict]) -> dict:
     rows = [r for r in recs if "id" in r]
     for r in rows:  # the sum of the stages (and of the one-time map index, where there is one)
-        r["total"] = sum(r[k] for k in STAGES[:-1]) + r.get("index", 0.0)
-    s = {k: 1000 * float(np.median([r[k] for r in rows])) for k in STAGES}
+        r["total"] = sum(r.get(k, 0.0) for k in STAGES[:-1]) + r.get("index", 0.0)
+    s = {k: 1000 * float(np.median([r.get(k, 0.0) for r in rows])) for k in STAGES}
     s["mean_total"] = 1000 * float(np.mean([r["total"] for r in rows]))
     s["top1"] = 100 * float(np.mean([r["top1"] for r in rows]))
     s["top3"] = 100 * float(np.mean([r.get("top3", np.nan) for r in rows]))
@@ -88,8 +89,8 @@ def _summary(recs: list[dict]) -> dict:
 
 def _paired(before: list[dict], after: list[dict], key: str) -> str:
     """Median over samples of after / before of one stage (``-`` when it takes no time)."""
-    base = {r["id"]: r[key] for r in before if "id" in r}
-    ratios = [r[key] / base[r["id"]] for r in after if "id" in r and base[r["id"]] > 5e-5]
+    base = {r["id"]: r.get(key, 0.0) for r in before if "id" in r}
+    ratios = [r.get(key, 0.0) / base[r["id"]] for r in after if "id" in r and base[r["id"]] > 5e-5]
     return f"{np.median(ratios):.2f}" if ratios else "-"
 
 
@@ -150,7 +151,7 @@ def main(argv=None) -> int:
     lines += [f"{len(jobs)} samples, preset `{a.preset}`, one core; CPU ms per query (median over samples); "
               "`total` is the sum of the stages and of the one-time map index (this tree), median and mean.", ""]
     C = _common.Column
-    keys = ("segment", "prepare", "retrieve", "align", "total", "mean_total")
+    keys = ("segment", "fuse", "prepare", "retrieve", "align", "integrity", "total", "mean_total")
     rows = [{"tree": k, **s} for k, s in summ.items()]
     if "before" in summ:
         b, n = summ["before"], summ["after"]
@@ -161,8 +162,8 @@ def main(argv=None) -> int:
         # ratio of medians (which samples sit at the median changes), much less this
         rows.append({"tree": "paired", **{k: _paired(recs["before"], recs["after"], k) for k in keys[:-1]},
                      "mean_total": "", **{k: "" for k in ("top1", "top3", "r1", "r2")}})
-    stage = [C(t, k, ".1f") for t, k in zip(("segment", "prepare", "retrieve", "align", "total (median)",
-                                             "total (mean)"), keys)]
+    stage = [C(t, k, ".1f") for t, k in zip(("segment", "fuse", "prepare", "retrieve", "align", "integrity",
+                                             "total (median)", "total (mean)"), keys)]
     lines += _common.markdown_table(
         [C("tree", "tree"), *stage, C("top-1x1 %", "top1", ".1f"), C("top-3x3 %", "top3", ".1f"),
          C("R@1m %", "r1", ".1f"), C("R@2m %", "r2", ".1f")], rows)
