@@ -211,7 +211,9 @@ def _coarse_rival_poses(result, pose: Pose2D) -> list[Pose2D]:
         turn = abs(math.degrees(wrap_angle(q.yaw - pose.yaw)))
         if q.distance(pose) <= LOCAL_RADIUS_M - RIVAL_SEARCH_M and min(turn, 180.0 - turn) <= RIVAL_DEG:
             continue
-        if any(q.distance(o) <= 2 * RIVAL_SEARCH_M and not _differs(q, o) for o in out):
+        # two coarse poses whose search discs overlap at about the same heading climb to the same peak
+        if any(q.distance(o) <= 2 * RIVAL_SEARCH_M
+               and abs(math.degrees(wrap_angle(q.yaw - o.yaw))) <= RIVAL_DEG for o in out):
             continue
         out.append(q)
     return out
@@ -250,9 +252,10 @@ def _rival_features(result, window, pose: Pose2D, prep, local_peak: float) -> tu
     if not math.isfinite(here):
         return out, [(p, s, "coarse") for p, s in rivals]
     out["latest_drop"] = float(np.clip(local_peak - here, -1.0, 1.0))
-    if rivals:
-        there = max(_peak_near(lprep, window, p.x, p.y, (p.yaw,), NEAR_M)[0] for p, _ in rivals)
-        out["latest_gap"] = float(np.clip(here - there, -1.0, 1.0))
+    there = [_peak_near(lprep, window, p.x, p.y, (p.yaw,), NEAR_M)[0] for p, _ in rivals]
+    there = [t for t in there if math.isfinite(t)]
+    if there:
+        out["latest_gap"] = float(np.clip(here - max(there), -1.0, 1.0))
     return out, [(p, s, "coarse") for p, s in rivals]
 
 
@@ -403,7 +406,9 @@ def evidence(result, window) -> Evidence:
         gap = score - feats["local_peak"]
         if gap < -HYPOTHESIS_GAP:
             continue
-        f = dict(feats, coarse_gap=gap, latest_gap=-feats["latest_gap"], local_peak=score)
+        # seen from the look-alike, the latest frame's preference is reversed (when it was measured)
+        lgap = -far["latest_gap"] if "latest_gap" in far else MISSING["latest_gap"]
+        f = dict(feats, coarse_gap=gap, latest_gap=lgap, local_peak=score)
         hyps.append((p, src, f, gap))
     if "final_score" in fine:
         for p, score, src in rivals:

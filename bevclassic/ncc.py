@@ -246,7 +246,7 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     shape = (r_n, k_n, span, span)
     a, b, b2 = a.reshape(shape), b.reshape(shape), b2.reshape(shape)
     if known is None:
-        nn, sq, qsq = (m[tix] for m in _template_moments(vals, w4, qq))
+        nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, w4, qq))
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
     return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4 if known is None else w4[tix], min_var=min_var,

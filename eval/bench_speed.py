@@ -90,7 +90,7 @@ def _summary(recs: list[dict]) -> dict:
 def _paired(before: list[dict], after: list[dict], key: str) -> str:
     """Median over samples of after / before of one stage (``-`` when it takes no time)."""
     base = {r["id"]: r.get(key, 0.0) for r in before if "id" in r}
-    ratios = [r.get(key, 0.0) / base[r["id"]] for r in after if "id" in r and base[r["id"]] > 5e-5]
+    ratios = [r.get(key, 0.0) / base[r["id"]] for r in after if "id" in r and base.get(r["id"], 0.0) > 5e-5]
     return f"{np.median(ratios):.2f}" if ratios else "-"
 
 

@@ -148,7 +148,7 @@ def calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
                      for b in range(bins) if (idx == b).any()) / len(p))
 
 
-def out_of_fold(X, y, groups, l2: float, features=integrity.FEATURES) -> np.ndarray:
+def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
     """Logistic probabilities of each sample from a model fitted without its fold."""
     ug = sorted(set(groups))
     fold_of = {g: i % FOLDS for i, g in enumerate(ug)}
@@ -158,15 +158,15 @@ def out_of_fold(X, y, groups, l2: float, features=integrity.FEATURES) -> np.ndar
     p = np.zeros(len(y))
     for f in range(FOLDS):
         tr, te = folds != f, folds == f
-        m = integrity.fit_model(X[tr], y[tr], l2=l2, features=features)
+        m = integrity.fit_model(X[tr], y[tr], l2=l2)
         p[te] = m.predict(X[te])
     return p
 
 
-def select_and_fit(X, y, groups, meta: dict, features=integrity.FEATURES) -> tuple[integrity.P2MModel, dict]:
+def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     scores = {}
     for l2 in L2_GRID:
-        p = out_of_fold(X, y, groups, l2, features)
+        p = out_of_fold(X, y, groups, l2)
         scores[l2] = (calibration_error(p, y) + float(np.mean((p - y) ** 2)), p)
     l2 = min(scores, key=lambda k: scores[k][0])
     p_oof = scores[l2][1]
@@ -183,7 +183,7 @@ def select_and_fit(X, y, groups, meta: dict, features=integrity.FEATURES) -> tup
     report = {"l2": l2, "cv_logistic": {"ece": calibration_error(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
               "cv_isotonic": {"ece": calibration_error(p_iso, y), "brier": float(np.mean((p_iso - y) ** 2))},
               "isotonic": bool(use_iso)}
-    model = integrity.fit_model(X, y, l2=l2, features=features, isotonic=p_oof if use_iso else None,
+    model = integrity.fit_model(X, y, l2=l2, isotonic=p_oof if use_iso else None,
                                 meta={**meta, "cv": report})
     return model, report
 

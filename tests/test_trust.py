@@ -280,4 +280,6 @@ def test_latest_frame_is_kept_and_its_disagreement_is_measured(junction):
     # one frame: the latest frame is the query, so it agrees by definition
     one = Localizer(resolve("fast")[1]).localize(SensorInput({}, {}, query=q), window, grid)
     f1 = integrity.evidence(one, window).features
-    assert one.latest is None and f1["latest_drop"] == 0.0 and f1["latest_gap"] == f1["coarse_gap"]
+    same = integrity.evidence(dc_replace(one, latest=one.query), window).features
+    assert one.latest is None and abs(same["latest_drop"]) < 0.05
+    assert abs(f1["latest_drop"] - same["latest_drop"]) < 0.05

@@ -24,7 +24,7 @@ from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
-           "rotated_canvas_frame", "valid_radius_m", "rotate_query", "rotate_queries", "rotate_masks", "area_resize", "query_to_window_transform",
+           "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "rotate_masks", "area_resize", "query_to_window_transform",
            "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
 
 
@@ -204,22 +204,15 @@ def rotated_canvas_frame(qframe: EgoFrame, radius_m: float | None = None) -> Map
     return MapFrame((-half, -half, half, half), qframe.resolution)
 
 
-def rotate_query(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaw: float,
-                 canvas: MapFrame) -> tuple[np.ndarray, np.ndarray]:
-    """The query drawn north-up at heading ``yaw`` on an ego-centred canvas.
+def rotate_queries(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaws,
+                   canvas: MapFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The query drawn north-up at each heading of ``yaws`` on an ego-centred canvas.
 
     Returns
     -------
-    layers : (C, D, D) float32
-    mask : (D, D) float32, 1 where the query observed the ground, else 0
+    layers : (R, C, D, D) float32
+    masks : (R, D, D) float32, 1 where the query observed the ground, else 0
     """
-    lay, mask = rotate_queries(layers, valid, qframe, [yaw], canvas)
-    return lay[0], mask[0]
-
-
-def rotate_queries(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaws,
-                   canvas: MapFrame) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`rotate_query` at each of ``yaws``: (R, C, D, D) layers and (R, D, D) masks."""
     from ..geometry import rotated_stack
 
     stack = np.concatenate([layers * valid[None], valid[None]])

@@ -81,6 +81,8 @@ class Positions:
         """:meth:`index_of` of each of the world points ``xy`` (n, 2)."""
         ox, oy = self.origin
         xy = np.asarray(xy, float).reshape(-1, 2)
+        if not np.isfinite(xy).all():  # index_of raises on NaN; rint would give INT_MIN silently
+            raise ValueError("Positions.indices_of: a point is not finite")
         # np.rint rounds halves to even, as round() does
         i = np.clip(np.rint((oy - xy[:, 1]) / self.resolution), 0, self.shape[0] - 1).astype(int)
         j = np.clip(np.rint((xy[:, 0] - ox) / self.resolution), 0, self.shape[1] - 1).astype(int)
