@@ -348,6 +348,11 @@ class MapSpectrum:
         :meth:`GroupedMapSpectrum.ncc`)."""
         return joint_ncc_shared_var(self, templates, masks, var)
 
+    def ncc_each(self, templates: np.ndarray, masks: np.ndarray) -> np.ndarray:
+        """:func:`joint_ncc`: each template under its own mask's variance (as
+        :meth:`GroupedMapSpectrum.ncc_each`)."""
+        return joint_ncc(self, templates, masks)
+
 
 def joint_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> np.ndarray:
     """NCC surfaces of K templates over the map canvas (valid placements only).
@@ -529,15 +534,16 @@ class GroupedMapSpectrum:
 
     def ncc(self, templates: np.ndarray, masks: np.ndarray, var: np.ndarray) -> np.ndarray:
         """(K, oh, ow) joint NCC of (K, C, h, w) templates with one variance surface ``var``."""
-        num_a, qe_a, n = _numerator(self.specs[0], templates[:, self.area], masks)
-        num_m, qe_m, _ = _numerator(self.specs[1], templates[:, self.mark], masks * self.disc[None])
-        return _finish(num_a + num_m, qe_a + qe_m, n, var[None])
+        return self._joint(templates, masks, var[None])
 
     def ncc_each(self, templates: np.ndarray, masks: np.ndarray) -> np.ndarray:
         """(K, oh, ow) joint NCC of each template under its own mask's :meth:`variance`, in one
         batch of FFTs: the same bits as :meth:`ncc` of one template at a time (headings far
         apart, whose masks differ)."""
-        var = self.variance(masks)
-        num_a, qe_a, n = _numerator(self.specs[0], templates[:, self.area], masks, alone=True)
-        num_m, qe_m, _ = _numerator(self.specs[1], templates[:, self.mark], masks * self.disc[None], alone=True)
+        return self._joint(templates, masks, self.variance(masks), alone=True)
+
+    def _joint(self, templates: np.ndarray, masks: np.ndarray, var: np.ndarray, alone: bool = False) -> np.ndarray:
+        """Both groups' numerators and query energies summed, over ``var`` ((1 or K), oh, ow)."""
+        num_a, qe_a, n = _numerator(self.specs[0], templates[:, self.area], masks, alone)
+        num_m, qe_m, _ = _numerator(self.specs[1], templates[:, self.mark], masks * self.disc[None], alone)
         return _finish(num_a + num_m, qe_a + qe_m, n, var)

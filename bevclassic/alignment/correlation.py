@@ -59,7 +59,7 @@ from ..grid import SearchGrid
 from ..raster import MARKING_CLASSES, BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
-from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc, joint_ncc_centre_var
+from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc_centre_var
 from ..retrieval._common import parabola, peak_offset
 from ._search import (SearchRegion, canvas_ncc, common_classes, map_canvas, query_at, query_to_window_transform,
                       rotate_masks, rotate_queries, rotated_canvas_frame, search_region, seed_headings,
@@ -157,19 +157,16 @@ def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int,
               centre: tuple[int, int] | None = None, var: np.ndarray | None = None) -> np.ndarray:
     """NCC surfaces for each heading; with ``centre`` the map variance is taken there,
     with ``var`` (the spectrum's ``variance`` surface) that one is used for every heading;
-    on a grouped spectrum without ``var`` each heading gets its own exact variance."""
+    otherwise each heading gets its own exact variance."""
     out = []
     for s in range(0, len(yaws), batch):
         t, m = _templates(level, yaws[s:s + batch])
-        if var is None and centre is None and isinstance(spec, GroupedMapSpectrum):
-            # level 0 sweeps headings tens of degrees apart: the variance of each under its own mask
-            out.append(spec.ncc_each(t, m))
-        elif var is not None:  # one variance surface (a MapSpectrum or a GroupedMapSpectrum)
+        if var is not None:  # one variance surface (a MapSpectrum or a GroupedMapSpectrum)
             out.append(spec.ncc(t, m, var))
         elif centre is not None:
             out.append(joint_ncc_centre_var(spec, t, m, centre))
-        else:
-            out.append(joint_ncc(spec, t, m))
+        else:  # level 0 sweeps headings tens of degrees apart: the variance of each under its own mask
+            out.append(spec.ncc_each(t, m))
     return np.concatenate(out)
 
 
