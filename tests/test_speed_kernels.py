@@ -56,7 +56,17 @@ def test_indices_of_equals_index_of():
     rng = np.random.default_rng(4)
     xy = np.column_stack([rng.uniform(90, 610, 300), rng.uniform(190, 710, 300)])
     xy[:4] = [(101.0, 699.0), (103.0, 695.0), (105.0, 693.0), (50.0, 800.0)]  # halves (to even), outside
-    assert pos.indices_of(xy) == [pos.index_of(p) for p in xy]
+    (ox, oy), res, (h, w) = pos.origin, pos.resolution, pos.shape
+
+    def one(p):  # the scalar rule index_of was written with: round() halves to even, then clip
+        return (int(np.clip(round((oy - float(p[1])) / res), 0, h - 1)),
+                int(np.clip(round((float(p[0]) - ox) / res), 0, w - 1)))
+
+    want = [one(p) for p in xy]
+    assert pos.indices_of(xy) == want
+    assert [pos.index_of(p) for p in xy] == want
+    with pytest.raises(ValueError):
+        pos.index_of((float("nan"), 300.0))
 
 
 def _peaks_one_by_one(score, pos, centres, yaws, offs, t, step):

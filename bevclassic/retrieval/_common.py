@@ -72,16 +72,13 @@ class Positions:
 
     def index_of(self, xy) -> tuple[int, int]:
         """Nearest position (i, j) to a world point, clipped to the surface."""
-        ox, oy = self.origin
-        i = int(np.clip(round((oy - float(xy[1])) / self.resolution), 0, self.shape[0] - 1))
-        j = int(np.clip(round((float(xy[0]) - ox) / self.resolution), 0, self.shape[1] - 1))
-        return i, j
+        return self.indices_of([xy])[0]
 
     def indices_of(self, xy) -> list[tuple[int, int]]:
-        """:meth:`index_of` of each of the world points ``xy`` (n, 2)."""
+        """Nearest positions (i, j) to the world points ``xy`` (n, 2), clipped to the surface."""
         ox, oy = self.origin
         xy = np.asarray(xy, float).reshape(-1, 2)
-        if not np.isfinite(xy).all():  # index_of raises on NaN; rint would give INT_MIN silently
+        if not np.isfinite(xy).all():  # rint would give INT_MIN silently
             raise ValueError("Positions.indices_of: a point is not finite")
         # np.rint rounds halves to even, as round() does
         i = np.clip(np.rint((oy - xy[:, 1]) / self.resolution), 0, self.shape[0] - 1).astype(int)
