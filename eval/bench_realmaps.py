@@ -237,12 +237,21 @@ PAPER = ("paper, nuScenes val, learned BEV", "46.7", "86.4", "38.5-39.8", "52-54
 PAPER_GT = ("paper, nuScenes val, ground-truth BEV", "50.9", "89.9", "-", "-", "-", "-", "-", "-", "-", "-", "-")
 
 
-def _integrity_cells(o: dict) -> tuple[str, ...]:
-    """p_2m calibration of a run (``sure and wrong``: p_2m >= 0.9 and more than 10 m off)."""
+def _result_cells(run) -> tuple[str, ...]:
+    """A run's cells under RECALL_TITLES + INTEGRITY_TITLES (``sure and wrong``: p_2m >= 0.9 and
+    more than 10 m off)."""
+    o = run.metrics["splits"]["overall"]
+    t = run.metrics.get("timing") or {}
     m = o.get("integrity") or {}
     at = (m.get("at") or {}).get("0.9") or {}
-    return ("-" if m.get("ece") is None else f"{m['ece']:.3f}", pct(at.get("coverage")), pct(at.get("precision")),
+    return (pct(o["top1x1"]), pct(o["top3x3"]), *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
+            "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}",
+            "-" if m.get("ece") is None else f"{m['ece']:.3f}", pct(at.get("coverage")), pct(at.get("precision")),
             str(m.get("sure_and_wrong", "-")))
+
+
+def _queries(run) -> str:
+    return str(run.metrics["splits"]["overall"]["n"])
 
 
 def _characterize(ds_dir: Path) -> dict:
@@ -304,6 +313,7 @@ def localize(args, data: Path) -> int:
     work = Path(args.work)
     names = args.maps or [m for m in MAPS if m not in ONLY_CLASSES]
     rows, notes, chars = [], [], {}
+    seed_tag = f"_s{args.seed}" if args.seed else ""  # seed 0's run folders keep their old names
     cpu0 = time.process_time()
     for preset in args.presets:
         try:
@@ -319,13 +329,8 @@ def localize(args, data: Path) -> int:
                 ds = _build(name, level, data, work, args.samples, seed=args.seed)
                 if name not in chars:
                     chars[name] = _characterize(ds)
-                run = evaluate(ds, work / "runs" / (f"{name}_{level}_{preset}" + (f"_s{args.seed}" if args.seed else "")),
-                               cfg, label=label, plots=False)
-                o = run.metrics["splits"]["overall"]
-                t = run.metrics.get("timing") or {}
-                rows.append((f"{name}", level, preset, str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
-                             *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
-                             "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}", *_integrity_cells(o)))
+                run = evaluate(ds, work / "runs" / f"{name}_{level}_{preset}{seed_tag}", cfg, label=label, plots=False)
+                rows.append((f"{name}", level, preset, _queries(run), *_result_cells(run)))
                 print(" | ".join(rows[-1]), flush=True)
     for spec in args.extra_runs:
         try:
@@ -341,11 +346,7 @@ def localize(args, data: Path) -> int:
         ds = _build(name, level, data, work, args.samples)
         run = evaluate(ds, work / "runs" / (f"{name}_{level}_{preset}" + (f"_l{limit}" if limit else "")), cfg,
                        label=label, plots=False, limit=limit)
-        o = run.metrics["splits"]["overall"]
-        t = run.metrics.get("timing") or {}
-        rows.append((name, level, preset + (f" (first {limit})" if limit else ""), str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
-                     *(pct(o["recall_m"].get(k)) for k in ("1", "2", "5", "10")),
-                     "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}", *_integrity_cells(o)))
+        rows.append((name, level, preset + (f" (first {limit})" if limit else ""), _queries(run), *_result_cells(run)))
         print(" | ".join(rows[-1]), flush=True)
     hist_rows = []
     ran = [p for p in args.presets if not any(n.startswith(f"preset `{p}`") for n in notes)]
@@ -354,13 +355,9 @@ def localize(args, data: Path) -> int:
         ds = _build(name, "noisy", data, work, args.history_samples or args.samples, frames=K, seed=args.seed)
         for k in (1, K):
             label, cfg = resolve(ran[0], {"frames": k})
-            run = evaluate(ds, work / "runs" / (f"{name}_noisy_f{K}_{ran[0]}_k{k}" + (f"_s{args.seed}" if args.seed else "")),
-                           cfg, label=label, plots=False)
-            o = run.metrics["splits"]["overall"]
-            t = run.metrics.get("timing") or {}
-            hist_rows.append((name, "noisy", ran[0], str(k), str(o["n"]), pct(o["top1x1"]), pct(o["top3x3"]),
-                              *(pct(o["recall_m"].get(j)) for j in ("1", "2", "5", "10")),
-                              "-" if t.get("mean_cpu_ms") is None else f"{t['mean_cpu_ms']:.0f}", *_integrity_cells(o)))
+            run = evaluate(ds, work / "runs" / f"{name}_noisy_f{K}_{ran[0]}_k{k}{seed_tag}", cfg, label=label,
+                           plots=False)
+            hist_rows.append((name, "noisy", ran[0], str(k), _queries(run), *_result_cells(run)))
             print(" | ".join(hist_rows[-1]), flush=True)
     lines = _common.header("Localization on real maps (from-map datasets) beside synthetic towns and the paper",
                            __file__, args.argv)

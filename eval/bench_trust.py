@@ -43,6 +43,12 @@ SETS = {
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 
 
+def unpack(spec) -> tuple:
+    """(kind, level, seeds, samples, preset, frames) of a SETS entry (frames 1 when not given)."""
+    kind, level, seeds, samples, preset, *rest = spec
+    return kind, level, seeds, samples, preset, rest[0] if rest else 1
+
+
 def datasets(kind: str, level: str, seeds, samples: int, data: Path, work: Path, frames: int = 1) -> list[Path]:
     from bevclassic.dataset import Dataset
 
@@ -86,8 +92,7 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
     from bevclassic.metrics import integrity, score_sample
     from bevclassic.presets import resolve
 
-    kind, level, seeds, samples, preset, *rest = spec
-    frames = rest[0] if rest else 1
+    kind, level, seeds, samples, preset, frames = unpack(spec)
     label, cfg = resolve(preset, {"frames": frames} if frames > 1 else None)
     scores, hyps, cpu, cpu_int = [], [], [], []
     for d in datasets(kind, level, seeds, samples, data, work, frames):
@@ -121,8 +126,7 @@ def cost(data: Path, work: Path, n: int = 30, name: str = "synthetic noisy") -> 
     from bevclassic.localizer import Localizer, LocalizerConfig
     from bevclassic.presets import resolve
 
-    kind, level, seeds, samples, preset, *rest = SETS[name]
-    frames = rest[0] if rest else 1
+    kind, level, seeds, samples, preset, frames = unpack(SETS[name])
     d = datasets(kind, level, seeds[:1], samples, data, work, frames)[0]
     ds = Dataset(d)
     _, cfg = resolve(preset, {"calibration": "none", "frames": frames})

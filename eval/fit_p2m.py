@@ -192,10 +192,10 @@ def ablation(tables, fam: str) -> None:
     """Out-of-fold ECE / Brier / coverage and precision at 0.9 / poses > 10 m off at p >= 0.9 and
     the highest p_2m of a pose > 10 m off: all features, all but session 6's, the level-0 ratio."""
     X = np.array([r for t in tables for r in t["rows"]], float)
-    y = (np.array([e for t in tables for e in t["errors_m"]]) <= 2.0).astype(float)
+    err = np.array([e for t in tables for e in t["errors_m"]])
+    y = (err <= 2.0).astype(float)
     groups = [t["set"] for t in tables for _ in t["rows"]]
     new = ("coarse_gap", "latest_drop", "latest_gap")  # session 6: far look-alikes, the latest frame
-    err = np.array([e for t in tables for e in t["errors_m"]])
     for name, cols in (("all", list(range(len(integrity.FEATURES)))),
                        ("without far look-alikes / latest frame",
                         [i for i, f in enumerate(integrity.FEATURES) if f not in new]),
