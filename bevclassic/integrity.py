@@ -240,23 +240,23 @@ def _rival_features(result, window, pose: Pose2D, prep, local_peak: float) -> tu
         if math.isfinite(score) and _differs(at, pose):
             rivals.append((at, score))
     out = {}
+    far = [(p, s, "coarse") for p, s in rivals]
     if rivals:
         out["coarse_gap"] = float(np.clip(local_peak - max(s for _, s in rivals), -1.0, 1.0))
-    latest = getattr(result, "latest", None)
-    lprep = _prepared(latest, window) if latest is not None else None
+    lprep = _prepared(result.latest, window) if result.latest is not None else None
     if lprep is None:
         if "coarse_gap" in out:
             out["latest_gap"] = out["coarse_gap"]
-        return out, [(p, s, "coarse") for p, s in rivals]
+        return out, far
     here, _ = _peak_near(lprep, window, pose.x, pose.y, (pose.yaw,), NEAR_M)
     if not math.isfinite(here):
-        return out, [(p, s, "coarse") for p, s in rivals]
+        return out, far
     out["latest_drop"] = float(np.clip(local_peak - here, -1.0, 1.0))
     there = [_peak_near(lprep, window, p.x, p.y, (p.yaw,), NEAR_M)[0] for p, _ in rivals]
     there = [t for t in there if math.isfinite(t)]
     if there:
         out["latest_gap"] = float(np.clip(here - max(there), -1.0, 1.0))
-    return out, [(p, s, "coarse") for p, s in rivals]
+    return out, far
 
 
 def _final_states(alignment) -> list[tuple[Pose2D, float]]:
