@@ -18,6 +18,20 @@ def real_data(*parts: str) -> Path:
     return p
 
 
+def grid_roads(rng, size_px: int, first: int, widths: tuple[int, int], gaps: tuple[int, int]):
+    """(axis, start, width) in pixels of a toy town's straight roads: rows (axis 0), then
+    columns (axis 1), each axis from ``first`` on, every road's width and the gap after it
+    drawn from ``rng.integers(*widths)`` and ``rng.integers(*gaps)`` in that order."""
+    roads = []
+    for axis in (0, 1):
+        pos = first
+        while pos < size_px - 10:
+            width = int(rng.integers(*widths))
+            roads.append((axis, pos, width))
+            pos += width + int(rng.integers(*gaps))
+    return roads
+
+
 @pytest.fixture
 def data_dir() -> Path:
     return real_data()

@@ -22,6 +22,7 @@ from bevclassic.learned import data as ldata  # noqa: E402
 from bevclassic.learned.nets import (CrossAttentionRetriever, ModelConfig, load_model,  # noqa: E402
                                      retrieval_loss, save_model, soft_target)
 from bevclassic.raster import CLASSES, BEVRaster, MapRaster, render_query  # noqa: E402
+from conftest import grid_roads  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -36,19 +37,15 @@ def _town(seed: int, size: float = 200.0, res: float = 1.0) -> MapRaster:
     frame = MapFrame((0.0, 0.0, size, size), res)
     h, w = frame.shape
     layers = np.zeros((len(CLASSES), h, w), bool)
-    for axis in (0, 1):
-        pos = 10
-        while pos < h - 10:
-            width = int(rng.integers(6, 14))
-            sl = slice(pos, pos + width)
-            walk = slice(max(0, pos - 3), min(h, pos + width + 3))
-            if axis == 0:
-                layers[2, walk, :] = True
-                layers[0, sl, :] = True
-            else:
-                layers[2, :, walk] = True
-                layers[0, :, sl] = True
-            pos += width + int(rng.integers(20, 70))
+    for axis, pos, width in grid_roads(rng, h, 10, (6, 14), (20, 70)):
+        sl = slice(pos, pos + width)
+        walk = slice(max(0, pos - 3), min(h, pos + width + 3))
+        if axis == 0:
+            layers[2, walk, :] = True
+            layers[0, sl, :] = True
+        else:
+            layers[2, :, walk] = True
+            layers[0, :, sl] = True
     for _ in range(6):
         r, c = rng.integers(0, h - 25), rng.integers(0, w - 25)
         layers[4, r:r + int(rng.integers(8, 25)), c:c + int(rng.integers(8, 25))] = True

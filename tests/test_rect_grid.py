@@ -10,6 +10,7 @@ import pytest
 from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
 from bevclassic.grid import SearchGrid
 from bevclassic.raster import CLASSES, MapRaster, render_query
+from conftest import grid_roads
 
 GRID = SearchGrid((100.0, 200.0, 200.0, 260.0), (6, 10))   # 10 m cells: 6 rows, 10 columns
 
@@ -19,15 +20,11 @@ def _town(seed: int = 3, size: float = 300.0) -> MapRaster:
     frame = MapFrame((0.0, 0.0, size, size), 1.0)
     h, w = frame.shape
     layers = np.zeros((len(CLASSES), h, w), bool)
-    for axis in (0, 1):
-        pos = 5
-        while pos < h - 10:
-            width = int(rng.integers(6, 12))
-            if axis == 0:
-                layers[0, pos:pos + width, :] = True
-            else:
-                layers[0, :, pos:pos + width] = True
-            pos += width + int(rng.integers(15, 40))
+    for axis, pos, width in grid_roads(rng, h, 5, (6, 12), (15, 40)):
+        if axis == 0:
+            layers[0, pos:pos + width, :] = True
+        else:
+            layers[0, :, pos:pos + width] = True
     for _ in range(12):
         r, c = rng.integers(0, h - 20), rng.integers(0, w - 20)
         layers[4, r:r + int(rng.integers(5, 20)), c:c + int(rng.integers(5, 20))] = True
