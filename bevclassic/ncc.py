@@ -189,21 +189,42 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     -------
     (R, K, span, span) float32, equal to :func:`masked_ncc` up to rounding.
     """
+    wg = wts if wts.ndim == 4 else wts[:, None]
+    k_n = vals.shape[1]
+    groups = np.zeros(k_n, int) if wg.shape[1] == 1 else \
+        np.arange(k_n) if groups is None else np.asarray(groups)
+    used = np.unique(np.arange(len(which)) if template is None else template)
+    out = np.zeros((len(which), k_n, span, span), np.float32)
+    # each weight group is summed over the box its weights cover, not the whole template:
+    # outside it every term is 0 (the marking group's disc is often a fifth of the template)
+    for g in range(wg.shape[1]):
+        chans = np.flatnonzero(groups == g)
+        support = np.any(wg[used, g] > 0, axis=0)
+        rows, cols = np.flatnonzero(support.any(axis=1)), np.flatnonzero(support.any(axis=0))
+        if len(chans) == 0 or len(rows) == 0:
+            continue  # no channel, or no support: flat, NCC 0
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        out[:, chans] = _masked_ncc_box(
+            patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which, vals[:, chans, r0:r1, c0:c1],
+            wg[:, g:g + 1, r0:r1, c0:c1], span=span, template=template, min_var=min_var,
+            known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1])
+    return out
+
+
+def _masked_ncc_box(patches, which, vals, wts, *, span, known, template, min_var):
+    """:func:`masked_ncc_local` of channels that share one weight, ``wts`` (R, 1, h, w), over
+    templates of any shape (the box of a template its weights cover)."""
     from numpy.lib.stride_tricks import sliding_window_view
 
-    _, k_n, s, _ = vals.shape
+    _, k_n, sh, sw = vals.shape
     r_n = len(which)
     tix = np.arange(r_n) if template is None else np.asarray(template)
     o = span * span
-    wg = wts if wts.ndim == 4 else wts[:, None]
     if template is not None:  # only the templates these hypotheses use
         used, tix = np.unique(tix, return_inverse=True)
         tix = tix.ravel()
-        vals, wg = vals[used], wg[used]
-    if wg.shape[1] == 1:
-        w4 = np.broadcast_to(wg, vals.shape)
-    else:
-        w4 = wg[:, np.arange(wg.shape[1]) if groups is None else np.asarray(groups)]
+        vals, wts = vals[used], wts[used]
+    w4 = np.broadcast_to(wts, vals.shape)
     qq = _squared_values(vals, w4)
     a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
     if known is not None:
@@ -219,11 +240,11 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     starts = np.cumsum(counts) - counts
     parts = (vals, w4) if known is None else (vals, w4, qq)
     m = len(parts)
-    rows = np.empty((m * r_n, k_n, s * s), np.float32)
+    rows = np.empty((m * r_n, k_n, sh * sw), np.float32)
     for i0, n in zip(starts, counts):
         t = tix[order[i0:i0 + n]]
         for i, x in enumerate(parts):
-            rows[m * i0 + i * n:m * i0 + (i + 1) * n] = x[t].reshape(n, k_n, s * s)
+            rows[m * i0 + i * n:m * i0 + (i + 1) * n] = x[t].reshape(n, k_n, sh * sw)
 
     def back(x):  # (K, O, n) -> (n, K, O)
         return x.transpose(2, 0, 1)
@@ -232,14 +253,14 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
         sel = order[i0:i0 + n]
         c0 = m * i0
         patch = np.asarray(patches[p], np.float32)
-        win = sliding_window_view(patch, (s, s), axis=(1, 2)).reshape(k_n, o, s * s)
+        win = sliding_window_view(patch, (sh, sw), axis=(1, 2)).reshape(k_n, o, sh * sw)
         vw = rows[c0:c0 + 2 * n].transpose(1, 2, 0)  # (K, S*S, 2n): values, then weights
         ab = _small_matmul(win, vw)  # (K, O, 2n)
         a[sel], b[sel] = back(ab[..., :n]), back(ab[..., n:])
         # the squared windows: the same float products as windows of the squared patch
         b2[sel] = back(_small_matmul(win * win, vw[..., n:]))
         if known is not None:
-            kw = sliding_window_view(np.asarray(known[p], np.float32), (s, s)).reshape(1, o, s * s)
+            kw = sliding_window_view(np.asarray(known[p], np.float32), (sh, sw)).reshape(1, o, sh * sw)
             wvq = np.concatenate([rows[c0 + n:c0 + 2 * n], rows[c0:c0 + n], rows[c0 + 2 * n:c0 + 3 * n]])
             kk = _small_matmul(kw, wvq.transpose(1, 2, 0))  # (K, O, 3n): weights, values, squares
             nn[sel], sq[sel], qsq[sel] = back(kk[..., :n]), back(kk[..., n:2 * n]), back(kk[..., 2 * n:])
