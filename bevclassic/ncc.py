@@ -46,9 +46,17 @@ def rspectrum(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 def padded_rfft2(small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """``rfft2`` of templates zero-padded to ``shape``, one axis at a time: the rows that are all
-    zero padding are never transformed along the second axis (templates are smaller than
-    the canvas)."""
-    a = sfft.rfft(np.asarray(small, np.float32), n=shape[1], axis=-1, workers=1)
+    zero, the padding and those of the templates themselves (outside a marking disc or a
+    rotated mask), are never transformed along the second axis (their transform is zero)."""
+    small = np.asarray(small, np.float32)
+    lines = small.reshape(-1, small.shape[-1])
+    seen = np.flatnonzero(lines.any(axis=1))
+    if len(seen) == len(lines):
+        a = sfft.rfft(small, n=shape[1], axis=-1, workers=1)
+    else:
+        a = np.zeros((len(lines), shape[1] // 2 + 1), np.complex64)
+        a[seen] = sfft.rfft(lines[seen], n=shape[1], axis=-1, workers=1)
+        a = a.reshape(small.shape[:-1] + a.shape[-1:])
     return sfft.fft(a, n=shape[0], axis=-2, workers=1)
 
 
@@ -193,7 +201,9 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     k_n = vals.shape[1]
     groups = np.zeros(k_n, int) if wg.shape[1] == 1 else \
         np.arange(k_n) if groups is None else np.asarray(groups)
-    used = np.unique(np.arange(len(which)) if template is None else template)
+    # only the templates these hypotheses use
+    used, tix = np.unique(np.arange(len(which)) if template is None else template, return_inverse=True)
+    tix = tix.ravel()
     out = np.zeros((len(which), k_n, span, span), np.float32)
     # each weight group is summed over the box its weights cover, not the whole template:
     # outside it every term is 0 (the marking group's disc is often a fifth of the template)
@@ -205,25 +215,21 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
             continue  # no channel, or no support: flat, NCC 0
         r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
         out[:, chans] = _masked_ncc_box(
-            patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which, vals[:, chans, r0:r1, c0:c1],
-            wg[:, g:g + 1, r0:r1, c0:c1], span=span, template=template, min_var=min_var,
-            known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1])
+            patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which,
+            vals[used[:, None], chans, r0:r1, c0:c1], wg[used, g:g + 1, r0:r1, c0:c1], tix, span=span,
+            known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1], min_var=min_var)
     return out
 
 
-def _masked_ncc_box(patches, which, vals, wts, *, span, known, template, min_var):
-    """:func:`masked_ncc_local` of channels that share one weight, ``wts`` (R, 1, h, w), over
-    templates of any shape (the box of a template its weights cover)."""
+def _masked_ncc_box(patches, which, vals, wts, tix, *, span, known, min_var):
+    """:func:`masked_ncc_local` of channels that share one weight, over templates of any shape
+    (the box of a template its weights cover): ``vals`` (T, K, h, w), ``wts`` (T, 1, h, w),
+    ``tix`` (R,) the template of each hypothesis."""
     from numpy.lib.stride_tricks import sliding_window_view
 
     _, k_n, sh, sw = vals.shape
     r_n = len(which)
-    tix = np.arange(r_n) if template is None else np.asarray(template)
     o = span * span
-    if template is not None:  # only the templates these hypotheses use
-        used, tix = np.unique(tix, return_inverse=True)
-        tix = tix.ravel()
-        vals, wts = vals[used], wts[used]
     w4 = np.broadcast_to(wts, vals.shape)
     qq = _squared_values(vals, w4)
     a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
@@ -266,12 +272,11 @@ def _masked_ncc_box(patches, which, vals, wts, *, span, known, template, min_var
             nn[sel], sq[sel], qsq[sel] = back(kk[..., :n]), back(kk[..., n:2 * n]), back(kk[..., 2 * n:])
     shape = (r_n, k_n, span, span)
     a, b, b2 = a.reshape(shape), b.reshape(shape), b2.reshape(shape)
-    if known is None:
-        nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, w4, qq))
+    if known is None:  # the support of the weight shared by the channels: summed once
+        nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
-    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4 if known is None else w4[tix], min_var=min_var,
-                             map_partly_known=known is not None)
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4[tix], min_var=min_var, map_partly_known=known is not None)
 
 
 def _squared_values(vals: np.ndarray, w4: np.ndarray) -> np.ndarray:
@@ -279,8 +284,9 @@ def _squared_values(vals: np.ndarray, w4: np.ndarray) -> np.ndarray:
     vals = np.asarray(vals, np.float32)
     # divided everywhere, then zeroed: a masked ``np.divide(where=)`` runs element by element,
     # several times slower, for the same correctly rounded quotients
+    qq = vals * vals
     with np.errstate(divide="ignore", invalid="ignore"):
-        qq = np.divide(vals * vals, w4)
+        np.divide(qq, w4, out=qq)
     np.copyto(qq, 0.0, where=~(w4 > 1e-6))
     return qq
 

@@ -1,12 +1,13 @@
-"""A class absent from the map canvas is skipped by the joint NCC's FFTs, bit for bit."""
+"""Work the NCC kernels skip (zero rows of templates, classes absent from the map) changes no bit."""
 from __future__ import annotations
 
 import math
 
 import numpy as np
 import pytest
+import scipy.fft as sfft
 
-from bevclassic.ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc, map_variance
+from bevclassic.ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc, map_variance, padded_rfft2
 
 AT_ROW, AT_COL = 9, 14
 
@@ -51,3 +52,21 @@ def test_absent_class_changes_no_bit(seed):
     ref_g = GroupedMapSpectrum(layers, masks.shape[1:], marking)
     _unskipped(ref_g.specs[0])
     assert np.array_equal(grouped.ncc_each(t, masks), ref_g.ncc_each(t, masks))
+
+
+def test_padded_rfft2_skips_zero_rows_bit_for_bit():
+    # marking templates are zero outside their disc, rotated masks in the corners
+    rng = np.random.default_rng(3)
+    t = rng.random((3, 2, 20, 17)).astype(np.float32)
+    t[:, :, :6] = 0.0
+    t[1, 0, 10:] = 0.0
+    t[2, 1] = 0.0
+    shape = (27, 32)
+    got = padded_rfft2(t, shape)
+    two_pass = sfft.fft(sfft.rfft(t, n=shape[1], axis=-1, workers=1), n=shape[0], axis=-2, workers=1)
+    assert got.shape == two_pass.shape == (3, 2, 27, 17) and got.dtype == np.complex64
+    assert np.array_equal(got, two_pass)
+    padded = np.zeros((3, 2) + shape, np.float32)
+    padded[..., :20, :17] = t
+    np.testing.assert_allclose(got, sfft.rfft2(padded), atol=1e-4)
+    assert not np.any(got[2, 1]) and np.abs(got[1, 0]).max() > 1.0
