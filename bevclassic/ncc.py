@@ -33,6 +33,8 @@ __all__ = ["rspectrum", "padded_rfft2", "template_spectrum", "irfft2_head", "fas
            "masked_ncc", "masked_ncc_local", "combine", "MapSpectrum", "joint_ncc", "joint_ncc_shared_var",
            "joint_ncc_centre_var", "map_variance", "GroupedMapSpectrum", "channel_sum", "live_channels"]
 
+# masked_ncc_local: floats of the map windows copied at once (a few MB: they stay in cache)
+_BATCH_FLOATS = 1 << 20
 # joint mode: below this map variance (per mask pixel) a placement sees a (nearly) constant
 # map: no evidence
 _MIN_VAR_FRACTION = 1e-3
@@ -230,46 +232,49 @@ def _masked_ncc_box(patches, which, vals, wts, tix, *, span, known, min_var):
     _, k_n, sh, sw = vals.shape
     r_n = len(which)
     o = span * span
-    w4 = np.broadcast_to(wts, vals.shape)
+    # one weight per channel in memory: gathers from a broadcast view are several times slower
+    w4 = np.ascontiguousarray(np.broadcast_to(wts, vals.shape))
     qq = _squared_values(vals, w4)
     a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
     if known is not None:
         nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
 
-    # each patch's templates as the rows of one block: their values, then their weights (and
-    # squared values), so a patch's products take a slice, not a gather. The products see the
-    # block transposed, (K, S*S, 2n): the layout (and so the BLAS call) of a gather along a
-    # last axis, which the one-column products (a pruned pair) depend on bit for bit
+    # patches with the same number n of hypotheses are done together, a few at a time: their
+    # windows in one copy, their templates as the rows of one block (values, then weights, then
+    # squared values), the products batched. Each product sees its block transposed, (S*S, 2n):
+    # the layout (and so the BLAS call) of a gather along a last axis, which the one-column
+    # products (a pruned pair) depend on bit for bit
     pats, of_patch = np.unique(which, return_inverse=True)
     order = np.argsort(of_patch.ravel(), kind="stable")  # hypotheses patch by patch
     counts = np.bincount(of_patch.ravel(), minlength=len(pats))
     starts = np.cumsum(counts) - counts
     parts = (vals, w4) if known is None else (vals, w4, qq)
-    m = len(parts)
-    rows = np.empty((m * r_n, k_n, sh * sw), np.float32)
-    for i0, n in zip(starts, counts):
-        t = tix[order[i0:i0 + n]]
-        for i, x in enumerate(parts):
-            rows[m * i0 + i * n:m * i0 + (i + 1) * n] = x[t].reshape(n, k_n, sh * sw)
+    m, hw = len(parts), sh * sw
+    step = max(1, _BATCH_FLOATS // (k_n * o * hw))
 
-    def back(x):  # (K, O, n) -> (n, K, O)
-        return x.transpose(2, 0, 1)
+    def back(x, lo, hi):  # (B, K, O, columns lo..hi) -> (B, hi - lo, K, O)
+        return x[..., lo:hi].transpose(0, 3, 1, 2)
 
-    for p, i0, n in zip(pats, starts, counts):
-        sel = order[i0:i0 + n]
-        c0 = m * i0
-        patch = np.asarray(patches[p], np.float32)
-        win = sliding_window_view(patch, (sh, sw), axis=(1, 2)).reshape(k_n, o, sh * sw)
-        vw = rows[c0:c0 + 2 * n].transpose(1, 2, 0)  # (K, S*S, 2n): values, then weights
-        ab = _small_matmul(win, vw)  # (K, O, 2n)
-        a[sel], b[sel] = back(ab[..., :n]), back(ab[..., n:])
-        # the squared windows: the same float products as windows of the squared patch
-        b2[sel] = back(_small_matmul(win * win, vw[..., n:]))
-        if known is not None:
-            kw = sliding_window_view(np.asarray(known[p], np.float32), (sh, sw)).reshape(1, o, sh * sw)
-            wvq = np.concatenate([rows[c0 + n:c0 + 2 * n], rows[c0:c0 + n], rows[c0 + 2 * n:c0 + 3 * n]])
-            kk = _small_matmul(kw, wvq.transpose(1, 2, 0))  # (K, O, 3n): weights, values, squares
-            nn[sel], sq[sel], qsq[sel] = back(kk[..., :n]), back(kk[..., n:2 * n]), back(kk[..., 2 * n:])
+    for n in np.unique(counts):
+        same = np.flatnonzero(counts == n)
+        for bp in (same[i:i + step] for i in range(0, len(same), step)):
+            sel = order[starts[bp][:, None] + np.arange(n)]  # (B, n) hypotheses of each patch
+            rows = np.empty((len(bp), m * n, k_n, hw), np.float32)
+            for i, x in enumerate(parts):
+                rows[:, i * n:(i + 1) * n] = x[tix[sel]].reshape(len(bp), n, k_n, hw)
+            win = sliding_window_view(np.asarray(patches[pats[bp]], np.float32), (sh, sw), axis=(2, 3))
+            win = win.reshape(len(bp), k_n, o, hw)
+            vw = rows[:, :2 * n].transpose(0, 2, 3, 1)  # (B, K, S*S, 2n): values, then weights
+            ab = _small_matmul(win, vw)  # (B, K, O, 2n)
+            a[sel], b[sel] = back(ab, 0, n), back(ab, n, 2 * n)
+            # the squared windows: the same float products as windows of the squared patch
+            b2[sel] = back(_small_matmul(win * win, vw[..., n:]), 0, n)
+            if known is not None:
+                kw = sliding_window_view(np.asarray(known[pats[bp]], np.float32), (sh, sw), axis=(1, 2))
+                wvq = np.concatenate([rows[:, n:2 * n], rows[:, :n], rows[:, 2 * n:]], axis=1)
+                # (B, K, O, 3n): weights, values, squares
+                kk = _small_matmul(kw.reshape(len(bp), 1, o, hw), wvq.transpose(0, 2, 3, 1))
+                nn[sel], sq[sel], qsq[sel] = back(kk, 0, n), back(kk, n, 2 * n), back(kk, 2 * n, 3 * n)
     shape = (r_n, k_n, span, span)
     a, b, b2 = a.reshape(shape), b.reshape(shape), b2.reshape(shape)
     if known is None:  # the support of the weight shared by the channels: summed once
@@ -315,17 +320,17 @@ def _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, *, min_var: float, map_partly_k
 
 
 def _small_matmul(x: np.ndarray, y: np.ndarray, max_work: int = 1 << 18) -> np.ndarray:
-    """``x @ y`` over (B, M, N) x (B, N, L), in chunks of the inner axis.
+    """``x @ y`` over (..., M, N) x (..., N, L), in chunks of the inner axis.
 
     Each product is kept below ``max_work`` multiply-adds: OpenBLAS runs such small
     products on the calling thread, while larger ones wake its thread pool, whose
     start-up and spinning cost several times the product itself at these sizes (and
     oversubscribes cores already used by a process pool).
     """
-    step = max(64, max_work // max(1, x.shape[1] * y.shape[2]))
-    out = np.matmul(x[..., :step], y[:, :step])
-    for i in range(step, x.shape[2], step):
-        out += np.matmul(x[..., i:i + step], y[:, i:i + step])
+    step = max(64, max_work // max(1, x.shape[-2] * y.shape[-1]))
+    out = np.matmul(x[..., :step], y[..., :step, :])
+    for i in range(step, x.shape[-1], step):
+        out += np.matmul(x[..., i:i + step], y[..., i:i + step, :])
     return out
 
 
