@@ -48,17 +48,9 @@ def rspectrum(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 def padded_rfft2(small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """``rfft2`` of templates zero-padded to ``shape``, one axis at a time: the rows that are all
-    zero, the padding and those of the templates themselves (outside a marking disc or a
-    rotated mask), are never transformed along the second axis (their transform is zero)."""
-    small = np.asarray(small, np.float32)
-    lines = small.reshape(-1, small.shape[-1])
-    seen = np.flatnonzero(lines.any(axis=1))
-    if len(seen) == len(lines):
-        a = sfft.rfft(small, n=shape[1], axis=-1, workers=1)
-    else:
-        a = np.zeros((len(lines), shape[1] // 2 + 1), np.complex64)
-        a[seen] = sfft.rfft(lines[seen], n=shape[1], axis=-1, workers=1)
-        a = a.reshape(small.shape[:-1] + a.shape[-1:])
+    zero padding are never transformed along the second axis (templates are smaller than
+    the canvas)."""
+    a = sfft.rfft(np.asarray(small, np.float32), n=shape[1], axis=-1, workers=1)
     return sfft.fft(a, n=shape[0], axis=-2, workers=1)
 
 
@@ -364,17 +356,11 @@ class MapSpectrum:
         self.template_shape = (th, tw)
         self.out_shape = (h - th + 1, w - tw + 1)
         self.fft_shape = (sfft.next_fast_len(h, real=True), sfft.next_fast_len(w, real=True))
-        # a class absent from the canvas (no car park nearby) correlates to exact zeros
-        # everywhere: its transforms, and every correlation with it, are skipped
-        self.live = live_channels(layers[None])
-        nl = len(self.live)
-        padded = np.zeros((nl + 1,) + self.fft_shape, np.float32)
-        padded[:nl, :h, :w] = layers[self.live]
-        padded[nl, :h, :w] = (layers * layers).sum(axis=0)
+        padded = np.zeros((c + 1,) + self.fft_shape, np.float32)
+        padded[:c, :h, :w] = layers
+        padded[c, :h, :w] = (layers * layers).sum(axis=0)
         f = sfft.rfft2(padded, workers=1)
-        self.f_layers = np.zeros((c,) + f.shape[1:], f.dtype)
-        self.f_layers[self.live] = f[:nl]
-        self.f_sq = f[nl]
+        self.f_layers, self.f_sq = f[:c], f[c]
         self.layers = layers
 
     def variance(self, mask: np.ndarray) -> np.ndarray:
@@ -412,8 +398,8 @@ def joint_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> np
     qz, q_energy, n = _centred(templates, masks)
     # zero-pad by hand: scipy's ``s=`` padding is several times slower than a plain copy
     th, tw = spec.template_shape
-    c = len(spec.live)
-    live = np.intersect1d(live_channels(qz), spec.live)
+    c = qz.shape[1]
+    live = live_channels(qz)
     nl = len(live)
     small = np.empty((k, nl + 1, th, tw), np.float32)
     small[:, :nl] = qz[:, live]
@@ -422,7 +408,7 @@ def joint_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> np
     fq, fm = f[:, :nl], f[:, nl]
     spectra = np.empty((k, c + 2) + f.shape[2:], f.dtype)
     spectra[:, 0] = channel_sum(fq, spec.f_layers, live, conj=True)
-    spectra[:, 1:c + 1] = np.conj(fm)[:, None] * spec.f_layers[spec.live][None]
+    spectra[:, 1:c + 1] = np.conj(fm)[:, None] * spec.f_layers[None]
     spectra[:, c + 1] = np.conj(fm) * spec.f_sq[None]
     sums = irfft2_head(spectra, spec.fft_shape, (oh, ow))
     num, sm, smm = sums[:, 0], sums[:, 1:c + 1], sums[:, c + 1]
@@ -453,7 +439,7 @@ def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray, alon
     oh, ow = spec.out_shape
     th, tw = spec.template_shape
     qz, q_energy, n = _centred(templates, masks, alone)
-    live = np.intersect1d(live_channels(qz), spec.live)
+    live = live_channels(qz)
     fq = padded_rfft2(qz[:, live], spec.fft_shape)
     num = irfft2_head(channel_sum(fq, spec.f_layers, live, conj=True), spec.fft_shape, (oh, ow))
     return num, q_energy, n
@@ -502,9 +488,9 @@ def map_variance(spec: MapSpectrum, mask: np.ndarray) -> np.ndarray:
     oh, ow = spec.out_shape
     # padded one axis at a time: the same bits as ``rfft2`` of the zero-padded mask
     fm = template_spectrum(masks, spec.fft_shape)
-    c = len(spec.live)
+    c = spec.f_layers.shape[0]
     spectra = np.empty((k, c + 1) + fm.shape[1:], fm.dtype)
-    spectra[:, :c] = fm[:, None] * spec.f_layers[spec.live][None]
+    spectra[:, :c] = fm[:, None] * spec.f_layers[None]
     spectra[:, c] = fm * spec.f_sq
     sums = irfft2_head(spectra, spec.fft_shape, (oh, ow))
     n = np.maximum(masks.sum(axis=(1, 2)), np.float32(1.0))[:, None, None]
