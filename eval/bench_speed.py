@@ -55,8 +55,13 @@ def _worker(dataset: str, ids: list[str], preset: str) -> list[dict]:
         err = float(np.hypot(r.pose.x - truth[0], r.pose.y - truth[1])) if r.ok else float("inf")
         cell, true_cell = r.cell, grid.cell_of(truth)
         near = cell is not None and max(abs(cell[0] - true_cell[0]), abs(cell[1] - true_cell[1])) <= 1
+        al = r.aligned[0].alignment.debug or {} if r.aligned else {}
+        # what p_2m reads: the retrieval's cell scores and margin, the aligner's level-0 score
         out.append({"id": sid, **{k: float(r.timings.get(k, 0.0)) for k in STAGES + ("index",)},
-                    "top1": cell == true_cell, "top3": near, "err": err})
+                    "top1": cell == true_cell, "top3": near, "err": err,
+                    "cells": np.asarray(r.retrieval.cell_scores, float).ravel().tolist(),
+                    "margin": float(r.retrieval.margin), "p_2m": float(r.p_2m), "confidence": float(r.confidence),
+                    "level0": float(al.get("level0_best", np.nan))})
     out.append({"_setup_s": time.process_time() - t0})
     return out
 
@@ -92,6 +97,25 @@ def _paired(before: list[dict], after: list[dict], key: str) -> str:
     base = {r["id"]: r.get(key, 0.0) for r in before if "id" in r}
     ratios = [r.get(key, 0.0) / base[r["id"]] for r in after if "id" in r and base.get(r["id"], 0.0) > 5e-5]
     return f"{np.median(ratios):.2f}" if ratios else "-"
+
+
+def _output_changes(before: dict[str, dict], after: list[dict]) -> list[str]:
+    """The largest change of what p_2m reads (records with those fields only)."""
+    pairs = [(before[r["id"]], r) for r in after if "cells" in r and "cells" in before[r["id"]]]
+    if not pairs:
+        return []
+
+    def largest(key):
+        d = [np.abs(np.subtract(a[key], b[key], where=np.isfinite(a[key]) & np.isfinite(b[key]),
+                                out=np.zeros(np.shape(a[key])))).max() for a, b in pairs]
+        return f"{max(d):.2g}"
+
+    def changed(key, tol):
+        return sum(abs(a[key] - b[key]) > tol for a, b in pairs if np.isfinite(a[key]) and np.isfinite(b[key]))
+
+    return [f"Largest change: cell score {largest('cells')}, margin {largest('margin')}, p_2m {largest('p_2m')}; "
+            f"the aligner's level-0 score moved by more than 1e-3 in {changed('level0', 1e-3)}, its confidence in "
+            f"{changed('confidence', 1e-3)} of {len(pairs)} samples."]
 
 
 #: per-sample outcomes compared between the trees
@@ -178,6 +202,7 @@ def main(argv=None) -> int:
                 changed.append(f"{r['id']} ({', '.join(flips)}; error {o['err']:.2f} -> {r['err']:.2f} m)")
         lines += ["", f"{moved} of {len(before)} samples changed their error; outcomes changed: "
                   + ("; ".join(changed) if changed else "none")]
+        lines += _output_changes(before, [r for r in recs["after"] if "id" in r])
     text = "\n".join(lines) + "\n"
     if a.out == "-":
         print(text)
