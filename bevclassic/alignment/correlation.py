@@ -310,9 +310,15 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
             states = ranked[: cfg.final_hypotheses] + [st for st in ranked[cfg.final_hypotheses:]
                                                        if st[4]]
         local_var = _variance_mode(cfg, li)
-        states = [(*_refine(window, classes, weights, levels[li], region, yaw_deg, xy, steps[li],
-                            steps[li - 1], cfg.refine_radius_m[li - 1], cfg, local_var), s0, sd)
-                  for yaw_deg, xy, _score, s0, sd in states]
+        span = cfg.shared_window_m if local_var != "centre" else 0.0
+        refined: list = [None] * len(states)
+        for group in _same_heading_groups(states, span):
+            res = _refine_shared(window, classes, weights, levels[li], region, states[group[0]][0],
+                                 [states[i][1] for i in group], steps[li], steps[li - 1],
+                                 cfg.refine_radius_m[li - 1], cfg, local_var)
+            for i, r in zip(group, res):
+                refined[i] = (*r, states[i][3], states[i][4])
+        states = refined
         debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
         debug["level_process_s"].append(time.process_time() - t_level - sum(debug["level_process_s"]))
     answer = _answer(states, cfg.seed_margin)
@@ -378,47 +384,79 @@ def _merge_states(states: list, radius_m: float, radius_deg: float) -> list:
     return out
 
 
+def _same_heading_groups(states: list, span_m: float) -> list[list[int]]:
+    """Indices of the states refined together: the same starting heading and all their positions
+    within ``span_m`` in x and in y (greedy, in order; 0 = every state alone)."""
+    groups: list[list[int]] = []
+    for i, (yaw_deg, xy, *_rest) in enumerate(states):
+        for g in groups:
+            pts = np.array([states[j][1] for j in g] + [xy], float)
+            if states[g[0]][0] == yaw_deg and np.all(pts.max(axis=0) - pts.min(axis=0) <= span_m):
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
 def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_deg: float, xy,
             step: float, prev_step: float, radius: float, cfg, variance: str):
     """Local search at one level; returns (yaw_deg, xy, score) of the interpolated peak."""
+    return _refine_shared(window, classes, weights, level, region, yaw_deg, [xy], step, prev_step, radius,
+                          cfg, variance)[0]
+
+
+def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion, yaw_deg: float, xys,
+                   step: float, prev_step: float, radius: float, cfg, variance: str) -> list:
+    """:func:`_refine` of hypotheses that start at one heading, on one canvas covering all their
+    windows: the map spectrum, the shared variance and every heading's surface are computed once
+    for all of them (hypotheses a few metres apart search nearly the same ground). Each one keeps
+    its own window, heading sweep and peak; one (yaw, xy, score) per hypothesis."""
     # the previous level's interpolated heading is good to about half its step
     n = max(1, int(math.ceil(0.5 * prev_step / step - 1e-9)))
-    center_b = (xy[0] - radius, xy[1] - radius, xy[0] + radius, xy[1] + radius)
+    pts = np.asarray(xys, float).reshape(-1, 2)
+    center_b = (pts[:, 0].min() - radius, pts[:, 1].min() - radius,
+                pts[:, 0].max() + radius, pts[:, 1].max() + radius)
     spec, frame = _search_canvas(window, classes, weights, level, center_b, grouped=variance == "shared")
     cache: dict[float, np.ndarray] = {}
-    center = yaw_deg
     centre = var = None
     if variance == "centre":
+        if len(pts) > 1:
+            raise ValueError("the centre variance belongs to one window: refine one hypothesis at a time")
         oh, ow = spec.out_shape
         centre = (oh // 2, ow // 2)
     elif variance == "shared":
         # the headings swept here differ by a fraction of a degree: one variance surface
         var = spec.variance(rotate_masks(level.valid, level.qframe, np.radians([yaw_deg]), level.canvas)[0])
-    for _attempt in range(2):
-        yaws = np.round(center + step * np.arange(-n, n + 1), 6)
-        todo = np.array([y for y in yaws if y not in cache])
-        if len(todo):
-            for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch, centre, var)):
-                cache[float(y)] = s
-        vol = np.stack([cache[float(y)] for y in yaws])
-        oh, ow = vol.shape[1:]
-        rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
-        pos = _ego_world(frame, level, rr, cc)
-        bad = ~region.contains(pos) | (np.hypot(pos[..., 0] - xy[0], pos[..., 1] - xy[1]) > radius + 1e-6)
-        vol = np.where(bad[None], -np.inf, vol)
-        k, r, c = np.unravel_index(int(np.argmax(vol)), vol.shape)
+    oh, ow = spec.out_shape
+    rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
+    pos = _ego_world(frame, level, rr, cc)
+    outside = ~region.contains(pos)
+    out = []
+    for xy in pts:
+        center = yaw_deg
+        bad = outside | (np.hypot(pos[..., 0] - xy[0], pos[..., 1] - xy[1]) > radius + 1e-6)
+        for _attempt in range(2):
+            yaws = np.round(center + step * np.arange(-n, n + 1), 6)
+            todo = np.array([y for y in yaws if y not in cache])
+            if len(todo):
+                for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch, centre, var)):
+                    cache[float(y)] = s
+            vol = np.stack([cache[float(y)] for y in yaws])
+            vol = np.where(bad[None], -np.inf, vol)
+            k, r, c = np.unravel_index(int(np.argmax(vol)), vol.shape)
+            if 0 < k < len(yaws) - 1:
+                break
+            center = float(yaws[k])  # the peak is at the edge of the sweep: move the sweep
+        per_yaw = vol.reshape(len(yaws), -1).max(axis=1)
+        dk = 0.0
         if 0 < k < len(yaws) - 1:
-            break
-        center = float(yaws[k])  # the peak is at the edge of the sweep: move the sweep
-    per_yaw = vol.reshape(len(yaws), -1).max(axis=1)
-    dk = 0.0
-    if 0 < k < len(yaws) - 1:
-        dk = parabola(per_yaw[k - 1], per_yaw[k], per_yaw[k + 1])
-    surf = np.where(np.isfinite(vol[k]), vol[k], np.nanmin(np.where(np.isfinite(vol[k]), vol[k], np.inf)))
-    dr, dc = peak_offset(surf, int(r), int(c))
-    fr, fc = int(r) + dr, int(c) + dc
-    out_xy = _ego_world(frame, level, fr, fc)
-    return float(yaws[k] + dk * step), out_xy, float(vol[k, r, c])
+            dk = parabola(per_yaw[k - 1], per_yaw[k], per_yaw[k + 1])
+        surf = np.where(np.isfinite(vol[k]), vol[k], np.nanmin(np.where(np.isfinite(vol[k]), vol[k], np.inf)))
+        dr, dc = peak_offset(surf, int(r), int(c))
+        fr, fc = int(r) + dr, int(c) + dc
+        out.append((float(yaws[k] + dk * step), _ego_world(frame, level, fr, fc), float(vol[k, r, c])))
+    return out
 
 
 @register("aligner", "correlation")
@@ -449,6 +487,11 @@ class CorrelationAligner:
         #: search window only ("centre": all finer levels, "last": the last level only; biased
         #: once the window is a few metres wide)
         refine_variance: Literal["exact", "shared", "centre", "last"] = "shared"
+        #: hypotheses that enter a finer level at the same heading with positions within this span
+        #: (metres, in x and in y) are searched on one map canvas covering all their windows: at
+        #: level 1 most such pairs lie 4-5 m apart (the level-0 peak spacing), so two windows are
+        #: mostly the same ground and one canvas costs little more than one (0 = each on its own)
+        shared_window_m: float = 16.0
         #: Gaussian blur (sigma, metres) of query and map at each level; empty = none
         blur_m: tuple[float, ...] = ()
         #: distinct level-0 peaks refined at the finer levels
@@ -496,6 +539,8 @@ class CorrelationAligner:
                 raise ValueError(f"blur_m needs {n} values >= 0 (one per level) or none")
             if any(r <= 0 for r in self.resolutions) or any(s <= 0 for s in self.heading_steps_deg):
                 raise ValueError("resolutions and heading steps must be positive")
+            if self.shared_window_m < 0:
+                raise ValueError(f"shared_window_m must be >= 0, got {self.shared_window_m}")
             if not 0.0 <= self.seed_margin <= 1.0:
                 raise ValueError(f"seed_margin must be in [0, 1], got {self.seed_margin}")
             if self.marking_reach not in ("valid", "seen"):
