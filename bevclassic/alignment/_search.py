@@ -72,7 +72,7 @@ def common_classes(query: BEVRaster, window: MapRaster) -> tuple[str, ...]:
 
 
 def area_resize(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Area-average a (C, H, W) or (H, W) float stack to ``shape``.
+    """Area-average a (C, H, W) or (H, W) float (or bool) stack to ``shape``, as float32.
 
     ``cv2.resize`` maps canvas corners to corners, so a canvas of the same metric
     extent at a coarser resolution keeps its geometry exactly.
@@ -156,8 +156,11 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
             # averaging the whole zero-filled canvas at the window's resolution, without it
             layers = np.zeros((len(classes),) + frame.shape, np.float32)
             known = np.zeros(frame.shape, np.float32)
-            layers[:, r0 // f:(r0 + h) // f, c0 // f:(c0 + w) // f] = area_resize(src.astype(np.float32),
-                                                                                (h // f, w // f))
+            # the window's layers go to float32 one channel at a time inside area_resize (or on
+            # assignment at the window's own resolution): converting the whole crop first costs more
+            # than the averaging at level 0
+            layers[:, r0 // f:(r0 + h) // f, c0 // f:(c0 + w) // f] = src if f == 1 else area_resize(
+                src, (h // f, w // f))
             known[r0 // f:(r0 + h) // f, c0 // f:(c0 + w) // f] = 1.0
         else:
             layers_base = np.zeros((len(classes),) + base.shape, np.float32)
