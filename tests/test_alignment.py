@@ -150,6 +150,7 @@ def test_unknown_config_key_raises(name):
     ("correlation", {"resolutions": [2.0, 1.0], "heading_steps_deg": [3.0]}, "heading_steps_deg"),
     ("correlation", {"refine_variance": "sometimes"}, "refine_variance"),
     ("correlation", {"seed_margin": -0.1}, "seed_margin"),
+    ("correlation", {"shared_window_m": -1.0}, "shared_window_m"),
     ("correlation", {"marking_reach": "far"}, "marking_reach"),
     ("correlation", {"marking_reach": "seen", "refine_variance": "exact"}, "marking_reach"),
     ("orb", {"model": "affine"}, "model"),
@@ -430,3 +431,39 @@ def test_bench_fine_tells_a_search_loss_from_a_score_loss(scene):
     away = Pose2D(pose.x + 20.0 * math.cos(pose.yaw), pose.y + 20.0 * math.sin(pose.yaw), pose.yaw)
     other = bench.search_or_score(loc, query, window, grid, aligned, away)
     assert other["kind"] == "score" and other["truth_score"] < other["answer_score"] - 0.05
+
+
+def test_hypotheses_refined_on_one_canvas_keep_their_own_windows_and_peaks(scene):
+    """Three hypotheses at one heading refined together (one canvas, one spectrum) land where each
+    refined alone does, up to the FFT's rounding: the two whose windows hold the known pose find it,
+    the one 13 m away stays inside its own window."""
+    from bevclassic.alignment._search import search_region
+    from bevclassic.alignment.correlation import (CorrelationAligner, _prepare_levels, _refine,
+                                                  _refine_shared)
+
+    pose, query, window, grid = scene
+    cfg = CorrelationAligner.Config()
+    classes, weights, levels = _prepare_levels(query, window, cfg)
+    region = search_region(window, grid, Candidate(grid.cell_of(pose.xy), 1.0))
+    yaw = round(math.degrees(pose.yaw) / 3.0) * 3.0  # a level-0 heading
+    xys = [np.array([pose.x + 2.0, pose.y - 1.0]), np.array([pose.x - 2.5, pose.y + 3.0]),
+           np.array([pose.x + 13.0, pose.y])]
+    args = (1.0, 3.0, 8.0, cfg, "shared")
+    alone = [_refine(window, classes, weights, levels[1], region, yaw, xy, *args) for xy in xys]
+    shared = _refine_shared(window, classes, weights, levels[1], region, yaw, xys, *args)
+    for (y0, p0, s0), (y1, p1, s1) in zip(alone, shared):
+        assert abs(y1 - y0) < 1e-3 and np.hypot(*(p1 - p0)) < 1e-3 and abs(s1 - s0) < 1e-4
+    for _yaw, p, _s in shared[:2]:
+        assert np.hypot(p[0] - pose.x, p[1] - pose.y) < 1.0
+    far = shared[2][1]
+    assert np.hypot(*(far - xys[2])) <= 8.0 + 1e-6 and np.hypot(far[0] - pose.x, far[1] - pose.y) > 4.0
+
+
+def test_same_heading_groups_join_states_at_one_heading_within_the_span():
+    from bevclassic.alignment.correlation import _same_heading_groups
+
+    states = [(30.0, np.array([0.0, 0.0])), (30.0, np.array([4.0, 3.0])), (33.0, np.array([1.0, 0.0])),
+              (30.0, np.array([20.0, 0.0])), (30.0, np.array([-10.0, 5.0]))]
+    assert _same_heading_groups(states, 16.0) == [[0, 1, 4], [2], [3]]
+    assert _same_heading_groups(states, 10.0) == [[0, 1], [2], [3], [4]]
+    assert _same_heading_groups(states, 0.0) == [[0], [1], [2], [3], [4]]

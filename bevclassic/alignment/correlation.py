@@ -389,7 +389,7 @@ def _same_heading_groups(states: list, span_m: float) -> list[list[int]]:
     within ``span_m`` in x and in y (greedy, in order; 0 = every state alone)."""
     groups: list[list[int]] = []
     for i, (yaw_deg, xy, *_rest) in enumerate(states):
-        for g in groups:
+        for g in groups if span_m > 0 else ():
             pts = np.array([states[j][1] for j in g] + [xy], float)
             if states[g[0]][0] == yaw_deg and np.all(pts.max(axis=0) - pts.min(axis=0) <= span_m):
                 g.append(i)
