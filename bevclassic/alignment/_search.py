@@ -153,15 +153,23 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
         f = int(round(resolution / wf.resolution))
         if abs(f * wf.resolution - resolution) < 1e-9 and not (h % f or w % f or r0 % f or c0 % f):
             # the crop covers whole canvas pixels: averaging the crop alone gives the same pixels as
-            # averaging the whole zero-filled canvas at the window's resolution, without it
-            layers = np.zeros((len(classes),) + frame.shape, np.float32)
+            # averaging the whole zero-filled canvas at the window's resolution, without it (the
+            # window's layers go to float32 one channel at a time inside area_resize)
+            block = area_resize(src, (h // f, w // f))
+            rect = (slice(r0 // f, (r0 + h) // f), slice(c0 // f, (c0 + w) // f))
             known = np.zeros(frame.shape, np.float32)
-            # the window's layers go to float32 one channel at a time inside area_resize (or on
-            # assignment at the window's own resolution): converting the whole crop first costs more
-            # than the averaging at level 0
-            layers[:, r0 // f:(r0 + h) // f, c0 // f:(c0 + w) // f] = src if f == 1 else area_resize(
-                src, (h // f, w // f))
-            known[r0 // f:(r0 + h) // f, c0 // f:(c0 + w) // f] = 1.0
+            known[rect] = 1.0
+            if block.shape[1:] == frame.shape:
+                layers = block
+            else:
+                # the unknown rest holds each class' mean over the known part, as below: the block's
+                # pixels in the order the masked gather below takes them, so the same sums, without
+                # the gather and the two canvas-sized temporaries of the blend
+                means = block.reshape(len(classes), -1).mean(axis=1)
+                layers = np.empty((len(classes),) + frame.shape, np.float32)
+                layers[:] = means[:, None, None]
+                layers[(slice(None),) + rect] = block
+                return layers, known > 0.5, frame
         else:
             layers_base = np.zeros((len(classes),) + base.shape, np.float32)
             known_base = np.zeros(base.shape, np.float32)
