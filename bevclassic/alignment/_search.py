@@ -24,7 +24,8 @@ from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
-           "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "rotate_masks", "area_resize", "query_to_window_transform",
+           "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "stacked_query", "rotate_stacked_query",
+           "rotate_masks", "area_resize", "query_to_window_transform",
            "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
 
 
@@ -224,22 +225,34 @@ def rotate_queries(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaws
     layers : (R, C, D, D) float32
     masks : (R, D, D) float32, 1 where the query observed the ground, else 0
     """
+    return rotate_stacked_query(stacked_query(layers, valid), qframe, yaws, canvas)
+
+
+def stacked_query(layers: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(C + 1, h, w) float32: the layers weighted by the validity, then the validity: what
+    :func:`rotate_stacked_query` warps (built once for all the headings of a query)."""
+    return np.concatenate([layers * valid[None], valid[None]]).astype(np.float32, copy=False)
+
+
+def rotate_stacked_query(stack: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rotate_queries` of a :func:`stacked_query`; the layers returned are a view of the
+    warp buffer (divided in place: a second buffer of this size costs more than the divide)."""
     from ..geometry import rotated_stack
 
-    stack = np.concatenate([layers * valid[None], valid[None]])
     out = rotated_stack(stack, yaws, dst_pixel_from_world=canvas.pixel_from_world(),
                         src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
+    n = len(stack) - 1
     v = out[:, -1]
     mask = (v > 0.5).astype(np.float32)
     v_safe = np.maximum(v, np.float32(1e-6))
-    lay = np.zeros((len(out), len(layers)) + out.shape[2:], np.float32)
-    for k in range(len(layers)):
-        if stack[k].any():  # a class the query never saw stays 0
+    for k in range(n):
+        if stack[k].any():  # a class the query never saw stays 0 (rotated_stack skips its warp)
             # divided everywhere, then zeroed outside the mask: the same quotients as a masked
             # ``np.divide(where=)``, which runs element by element, ten times slower
-            np.divide(out[:, k], v_safe, out=lay[:, k])
-            lay[:, k] *= mask
-    return lay, mask
+            np.divide(out[:, k], v_safe, out=out[:, k])
+            out[:, k] *= mask
+    return out[:, :n], mask
 
 
 def rotate_masks(valid: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame) -> np.ndarray:

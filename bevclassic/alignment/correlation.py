@@ -62,8 +62,8 @@ from ..stages import Alignment, Candidate
 from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc_centre_var
 from ..retrieval._common import parabola, peak_offset
 from ._search import (SearchRegion, canvas_ncc, common_classes, map_canvas, query_at, query_to_window_transform,
-                      rotate_masks, rotate_queries, rotated_canvas_frame, search_region, seed_headings,
-                      valid_radius_m)
+                      rotate_masks, rotate_stacked_query, rotated_canvas_frame, search_region, seed_headings,
+                      stacked_query, valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
            "correlation_search", "placement_ncc", "last_level_peak_near"]
@@ -101,6 +101,9 @@ class _Level:
     #: (class indices, disc on the rotated canvas) of the marking classes when they count only
     #: within the reach the query saw markings at (``marking_reach="seen"``); None: the valid mask
     marking: tuple[np.ndarray, np.ndarray] | None = None
+    #: the layers weighted by the validity, then the validity (``_search.stacked_query``): what each
+    #: heading's rotation warps, built once per query and level
+    stack: np.ndarray | None = None
 
     @property
     def half_m(self) -> float:
@@ -146,11 +149,12 @@ def _prepare_level(query: BEVRaster, classes, resolution: float, weights: np.nda
         uv = (np.arange(d) + 0.5 - d / 2) * resolution
         disc = (np.hypot(uv[None, :], uv[:, None]) <= mark_reach_m).astype(np.float32)
         marking = (mark_idx, disc)
-    return _Level(resolution, layers.astype(np.float32), valid, qframe, canvas, blur_m, marking)
+    layers = layers.astype(np.float32)
+    return _Level(resolution, layers, valid, qframe, canvas, blur_m, marking, stacked_query(layers, valid))
 
 
 def _templates(level: _Level, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return rotate_queries(level.layers, level.valid, level.qframe, yaws, level.canvas)
+    return rotate_stacked_query(level.stack, level.qframe, yaws, level.canvas)
 
 
 def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int,
