@@ -31,7 +31,9 @@ parabolic fits.
   taken at the window centre only, lost queries whose level-0 peak had slid along a road
   (along a straight road 2 m/px and even 1 m/px are nearly flat; only dash ends and
   walkway gaps at 0.5 m/px tell). Hypotheses that converge to one basin are merged
-  before the next level; the best two (and the seed's) reach the last level.
+  before the next level; the best two (and the seed's) reach the last level. Hypotheses
+  that enter a level at the same heading a few metres apart (``shared_window_m``) are
+  searched on one canvas covering their windows, each within its own window.
 * Cost: about 70-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
 * ``Alignment.debug["alternatives"]``: the other distinct last-level hypotheses, best
   first, as (pose, last-level score, level-0 score), the answer excluded.
@@ -415,7 +417,10 @@ def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion
     """:func:`_refine` of hypotheses that start at one heading, on one canvas covering all their
     windows: the map spectrum, the shared variance and every heading's surface are computed once
     for all of them (hypotheses a few metres apart search nearly the same ground). Each one keeps
-    its own window, heading sweep and peak; one (yaw, xy, score) per hypothesis."""
+    its own window, heading sweep and peak; one (yaw, xy, score) per hypothesis. Two that climb to
+    the same peak get the same score, so the merge before the next level keeps the first of them
+    (states are in level-0 rank order: the one with the higher level-0 score, which the
+    confidence then reads)."""
     # the previous level's interpolated heading is good to about half its step
     n = max(1, int(math.ceil(0.5 * prev_step / step - 1e-9)))
     pts = np.asarray(xys, float).reshape(-1, 2)
