@@ -128,3 +128,24 @@ def test_rotate_queries_layers_are_the_masked_quotients():
     assert np.array_equal(mask, (v > 0.5).astype(np.float32))
     assert np.array_equal(_bits(lay), _bits(ref))
     assert not lay[:, 1].any() and lay[:, 0].max() > 1.0
+
+
+def test_valid_radius_is_the_farthest_valid_pixel_corner():
+    """The far-corner distance of the farthest valid pixel, measured on every pixel by brute force
+    (the function measures only the first and last valid pixel of each row)."""
+    from bevclassic.alignment._search import valid_radius_m
+
+    rng = np.random.default_rng(8)
+    for shape, res in (((40, 40), 0.5), ((31, 17), 2.0)):
+        qframe = EgoFrame(shape, res)
+        for p in (0.02, 0.5):
+            valid = rng.random(shape) < p
+            rows, cols = np.nonzero(valid)
+            h, w = shape
+            du = np.maximum(np.abs(cols - w / 2), np.abs(cols + 1 - w / 2))
+            dv = np.maximum(np.abs(rows - h / 2), np.abs(rows + 1 - h / 2))
+            assert valid_radius_m(valid, qframe) == float(np.sqrt(du * du + dv * dv).max() * res)
+    one = np.zeros((10, 10), bool)
+    one[0, 9] = True  # the top-right pixel: its far corner is the canvas corner
+    assert valid_radius_m(one, EgoFrame((10, 10), 1.0)) == pytest.approx(math.hypot(5, 5))
+    assert valid_radius_m(np.zeros((10, 10), bool), EgoFrame((10, 10), 1.0)) == 0.0

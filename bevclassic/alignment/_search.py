@@ -190,11 +190,18 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
 
 def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
     """Largest distance from the ego origin to the far corner of a valid pixel, metres."""
-    if not np.any(valid > 0):
+    valid = np.asarray(valid) > 0
+    rows = np.flatnonzero(valid.any(axis=1))
+    if not len(rows):
         return 0.0
     h, w = qframe.shape
     r = qframe.resolution
-    rows, cols = np.nonzero(valid > 0)
+    # in each row the farthest valid pixel is its first or its last one: only those are measured
+    sub = valid[rows]
+    first = np.argmax(sub, axis=1)
+    last = sub.shape[1] - 1 - np.argmax(sub[:, ::-1], axis=1)
+    cols = np.concatenate([first, last])
+    rows = np.concatenate([rows, rows])
     # far corner of each pixel from the ego origin at (w/2, h/2)
     du = np.maximum(np.abs(cols - w / 2), np.abs(cols + 1 - w / 2))
     dv = np.maximum(np.abs(rows - h / 2), np.abs(rows + 1 - h / 2))
