@@ -244,7 +244,7 @@ def stacked_query(layers: np.ndarray, valid: np.ndarray) -> np.ndarray:
 def rotate_stacked_query(stack: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame
                          ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`rotate_queries` of a :func:`stacked_query`; the layers returned are a view of the
-    warp buffer (divided in place: a second buffer of this size costs more than the divide)."""
+    warp buffer (divided in place there: no second buffer of that size)."""
     from ..geometry import rotated_stack
 
     out = rotated_stack(stack, yaws, dst_pixel_from_world=canvas.pixel_from_world(),

@@ -499,7 +499,8 @@ class CorrelationAligner:
         #: hypotheses that enter a finer level at the same heading with positions within this span
         #: (metres, in x and in y) are searched on one map canvas covering all their windows: at
         #: level 1 most such pairs lie 4-5 m apart (the level-0 peak spacing), so two windows are
-        #: mostly the same ground and one canvas costs little more than one (0 = each on its own)
+        #: mostly the same ground and a canvas for both costs little more than one for either
+        #: (0 = each on its own: main's search before session 7, bit for bit)
         shared_window_m: float = 16.0
         #: Gaussian blur (sigma, metres) of query and map at each level; empty = none
         blur_m: tuple[float, ...] = ()
