@@ -24,7 +24,8 @@ from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
-           "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "rotate_masks", "area_resize", "query_to_window_transform",
+           "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "stacked_query", "rotate_stacked_query",
+           "rotate_masks", "area_resize", "query_to_window_transform",
            "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
 
 
@@ -72,7 +73,7 @@ def common_classes(query: BEVRaster, window: MapRaster) -> tuple[str, ...]:
 
 
 def area_resize(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Area-average a (C, H, W) or (H, W) float stack to ``shape``.
+    """Area-average a (C, H, W) or (H, W) float (or bool) stack to ``shape``, as float32.
 
     ``cv2.resize`` maps canvas corners to corners, so a canvas of the same metric
     extent at a coarser resolution keeps its geometry exactly.
@@ -153,12 +154,23 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
         f = int(round(resolution / wf.resolution))
         if abs(f * wf.resolution - resolution) < 1e-9 and not (h % f or w % f or r0 % f or c0 % f):
             # the crop covers whole canvas pixels: averaging the crop alone gives the same pixels as
-            # averaging the whole zero-filled canvas at the window's resolution, without it
-            layers = np.zeros((len(classes),) + frame.shape, np.float32)
+            # averaging the whole zero-filled canvas at the window's resolution, without it (the
+            # window's layers go to float32 one channel at a time inside area_resize)
+            block = area_resize(src, (h // f, w // f))
+            rect = (slice(r0 // f, (r0 + h) // f), slice(c0 // f, (c0 + w) // f))
             known = np.zeros(frame.shape, np.float32)
-            layers[:, r0 // f:(r0 + h) // f, c0 // f:(c0 + w) // f] = area_resize(src.astype(np.float32),
-                                                                                (h // f, w // f))
-            known[r0 // f:(r0 + h) // f, c0 // f:(c0 + w) // f] = 1.0
+            known[rect] = 1.0
+            if block.shape[1:] == frame.shape:
+                layers = block
+            else:
+                # the unknown rest holds each class' mean over the known part, as below: the block's
+                # pixels in the order the masked gather below takes them, so the same sums, without
+                # the gather and the two canvas-sized temporaries of the blend
+                means = block.reshape(len(classes), -1).mean(axis=1)
+                layers = np.empty((len(classes),) + frame.shape, np.float32)
+                layers[:] = means[:, None, None]
+                layers[(slice(None),) + rect] = block
+                return layers, known > 0.5, frame
         else:
             layers_base = np.zeros((len(classes),) + base.shape, np.float32)
             known_base = np.zeros(base.shape, np.float32)
@@ -178,11 +190,18 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
 
 def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
     """Largest distance from the ego origin to the far corner of a valid pixel, metres."""
-    if not np.any(valid > 0):
+    valid = np.asarray(valid) > 0
+    rows = np.flatnonzero(valid.any(axis=1))
+    if not len(rows):
         return 0.0
     h, w = qframe.shape
     r = qframe.resolution
-    rows, cols = np.nonzero(valid > 0)
+    # in each row the farthest valid pixel is its first or its last one: only those are measured
+    sub = valid[rows]
+    first = np.argmax(sub, axis=1)
+    last = sub.shape[1] - 1 - np.argmax(sub[:, ::-1], axis=1)
+    cols = np.concatenate([first, last])
+    rows = np.concatenate([rows, rows])
     # far corner of each pixel from the ego origin at (w/2, h/2)
     du = np.maximum(np.abs(cols - w / 2), np.abs(cols + 1 - w / 2))
     dv = np.maximum(np.abs(rows - h / 2), np.abs(rows + 1 - h / 2))
@@ -213,22 +232,34 @@ def rotate_queries(layers: np.ndarray, valid: np.ndarray, qframe: EgoFrame, yaws
     layers : (R, C, D, D) float32
     masks : (R, D, D) float32, 1 where the query observed the ground, else 0
     """
+    return rotate_stacked_query(stacked_query(layers, valid), qframe, yaws, canvas)
+
+
+def stacked_query(layers: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(C + 1, h, w) float32: the layers weighted by the validity, then the validity: what
+    :func:`rotate_stacked_query` warps (built once for all the headings of a query)."""
+    return np.concatenate([layers * valid[None], valid[None]]).astype(np.float32, copy=False)
+
+
+def rotate_stacked_query(stack: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rotate_queries` of a :func:`stacked_query`; the layers returned are a view of the
+    warp buffer (divided in place there: no second buffer of that size)."""
     from ..geometry import rotated_stack
 
-    stack = np.concatenate([layers * valid[None], valid[None]])
     out = rotated_stack(stack, yaws, dst_pixel_from_world=canvas.pixel_from_world(),
                         src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
+    n = len(stack) - 1
     v = out[:, -1]
     mask = (v > 0.5).astype(np.float32)
     v_safe = np.maximum(v, np.float32(1e-6))
-    lay = np.zeros((len(out), len(layers)) + out.shape[2:], np.float32)
-    for k in range(len(layers)):
-        if stack[k].any():  # a class the query never saw stays 0
+    for k in range(n):
+        if stack[k].any():  # a class the query never saw stays 0 (rotated_stack skips its warp)
             # divided everywhere, then zeroed outside the mask: the same quotients as a masked
             # ``np.divide(where=)``, which runs element by element, ten times slower
-            np.divide(out[:, k], v_safe, out=lay[:, k])
-            lay[:, k] *= mask
-    return lay, mask
+            np.divide(out[:, k], v_safe, out=out[:, k])
+            out[:, k] *= mask
+    return out[:, :n], mask
 
 
 def rotate_masks(valid: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame) -> np.ndarray:
