@@ -535,6 +535,10 @@ class GroupedMapSpectrum:
     scored under the query's valid mask, the marking classes under that mask times ``disc``
     (the ground within the reach the query saw markings at). One joint NCC over both groups.
 
+    The marking group is correlated over the bounding box of ``disc`` only (its templates are
+    zero outside it): templates cropped to the box on a canvas cropped by the same margins,
+    whose placements are the area group's (FFTs of about half the side at the finer levels).
+
     Parameters
     ----------
     layers : (C, H, W) float32, class-weighted map canvas.
@@ -547,14 +551,26 @@ class GroupedMapSpectrum:
         mark_idx, self.disc = marking
         self.mark = np.asarray(mark_idx)
         self.area = np.setdiff1d(np.arange(layers.shape[0]), self.mark)
-        self.specs = (MapSpectrum(layers[self.area], template_shape),
-                      MapSpectrum(layers[self.mark], template_shape))
-        self.out_shape = self.specs[0].out_shape
+        area = MapSpectrum(layers[self.area], template_shape)
+        self.out_shape = area.out_shape
+        rows, cols = np.flatnonzero(np.any(self.disc > 0, axis=1)), np.flatnonzero(np.any(self.disc > 0, axis=0))
+        if len(rows) == 0:  # no marking seen: the group is the whole template (its masks are zero)
+            rows, cols = np.arange(template_shape[0]), np.arange(template_shape[1])
+        #: the disc's bounding box in template pixels: rows, then columns
+        self.box = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+        r, c = self.box
+        oh, ow = self.out_shape
+        canvas = layers[self.mark, r.start:r.stop + oh - 1, c.start:c.stop + ow - 1]
+        self.specs = (area, MapSpectrum(canvas, (r.stop - r.start, c.stop - c.start)))
+
+    def marking_mask(self, mask: np.ndarray) -> np.ndarray:
+        """The marking group's mask(s): ``mask`` (..., h, w) times the disc, cropped to its box."""
+        return (mask * self.disc)[(Ellipsis,) + self.box]
 
     def variance(self, mask: np.ndarray) -> np.ndarray:
         """The map's variance under ``mask`` (h, w), each group under its own mask, (oh, ow);
         under each of a stack of masks (K, h, w), (K, oh, ow)."""
-        return map_variance(self.specs[0], mask) + map_variance(self.specs[1], mask * self.disc)
+        return map_variance(self.specs[0], mask) + map_variance(self.specs[1], self.marking_mask(mask))
 
     def ncc(self, templates: np.ndarray, masks: np.ndarray, var: np.ndarray) -> np.ndarray:
         """(K, oh, ow) joint NCC of (K, C, h, w) templates with one variance surface ``var``."""
@@ -569,5 +585,6 @@ class GroupedMapSpectrum:
     def _joint(self, templates: np.ndarray, masks: np.ndarray, var: np.ndarray, alone: bool = False) -> np.ndarray:
         """Both groups' numerators and query energies summed, over ``var`` ((1 or K), oh, ow)."""
         num_a, qe_a, n = _numerator(self.specs[0], templates[:, self.area], masks, alone)
-        num_m, qe_m, _ = _numerator(self.specs[1], templates[:, self.mark], masks * self.disc[None], alone)
+        marks = templates[:, self.mark][(Ellipsis,) + self.box]
+        num_m, qe_m, _ = _numerator(self.specs[1], marks, self.marking_mask(masks), alone)
         return _finish(num_a + num_m, qe_a + qe_m, n, var)

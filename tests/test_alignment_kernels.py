@@ -77,7 +77,7 @@ def test_grouped_ncc_each_equals_one_heading_at_a_time(seed, k):
     ref = []
     for i in range(k):
         var = (_variance_by_rfft2(spec.specs[0], masks[i])
-               + _variance_by_rfft2(spec.specs[1], masks[i] * marking[1]))
+               + _variance_by_rfft2(spec.specs[1], spec.marking_mask(masks[i])))
         ref.append(spec.ncc(t[i:i + 1], masks[i:i + 1], var))
     ref = np.concatenate(ref)
     assert got.shape == ref.shape == (k,) + spec.out_shape
