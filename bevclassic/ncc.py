@@ -33,6 +33,8 @@ __all__ = ["rspectrum", "padded_rfft2", "template_spectrum", "irfft2_head", "fas
            "masked_ncc", "masked_ncc_local", "combine", "MapSpectrum", "joint_ncc", "joint_ncc_shared_var",
            "joint_ncc_centre_var", "map_variance", "GroupedMapSpectrum", "channel_sum", "live_channels"]
 
+# masked_ncc_local: floats of the map windows copied at once (a few MB: they stay in cache)
+_BATCH_FLOATS = 1 << 20
 # joint mode: below this map variance (per mask pixel) a placement sees a (nearly) constant
 # map: no evidence
 _MIN_VAR_FRACTION = 1e-3
@@ -189,68 +191,89 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     -------
     (R, K, span, span) float32, equal to :func:`masked_ncc` up to rounding.
     """
+    wg = wts if wts.ndim == 4 else wts[:, None]
+    k_n = vals.shape[1]
+    groups = np.zeros(k_n, int) if wg.shape[1] == 1 else \
+        np.arange(k_n) if groups is None else np.asarray(groups)
+    # only the templates these hypotheses use
+    used, tix = np.unique(np.arange(len(which)) if template is None else template, return_inverse=True)
+    tix = tix.ravel()
+    out = np.zeros((len(which), k_n, span, span), np.float32)
+    # each weight group is summed over the box its weights cover, not the whole template:
+    # outside it every term is 0 (the marking group's disc is often a fifth of the template)
+    for g in range(wg.shape[1]):
+        chans = np.flatnonzero(groups == g)
+        support = np.any(wg[used, g] > 0, axis=0)
+        rows, cols = np.flatnonzero(support.any(axis=1)), np.flatnonzero(support.any(axis=0))
+        if len(chans) == 0 or len(rows) == 0:
+            continue  # no channel, or no support: flat, NCC 0
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        out[:, chans] = _masked_ncc_box(
+            patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which,
+            vals[used[:, None], chans, r0:r1, c0:c1], wg[used, g:g + 1, r0:r1, c0:c1], tix, span=span,
+            known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1], min_var=min_var)
+    return out
+
+
+def _masked_ncc_box(patches, which, vals, wts, tix, *, span, known, min_var):
+    """:func:`masked_ncc_local` of channels that share one weight, over templates of any shape
+    (the box of a template its weights cover): ``vals`` (T, K, h, w), ``wts`` (T, 1, h, w),
+    ``tix`` (R,) the template of each hypothesis."""
     from numpy.lib.stride_tricks import sliding_window_view
 
-    _, k_n, s, _ = vals.shape
+    _, k_n, sh, sw = vals.shape
     r_n = len(which)
-    tix = np.arange(r_n) if template is None else np.asarray(template)
     o = span * span
-    wg = wts if wts.ndim == 4 else wts[:, None]
-    if template is not None:  # only the templates these hypotheses use
-        used, tix = np.unique(tix, return_inverse=True)
-        tix = tix.ravel()
-        vals, wg = vals[used], wg[used]
-    if wg.shape[1] == 1:
-        w4 = np.broadcast_to(wg, vals.shape)
-    else:
-        w4 = wg[:, np.arange(wg.shape[1]) if groups is None else np.asarray(groups)]
+    # one weight per channel in memory: gathers from a broadcast view are several times slower
+    w4 = np.ascontiguousarray(np.broadcast_to(wts, vals.shape))
     qq = _squared_values(vals, w4)
     a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
     if known is not None:
         nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
 
-    # each patch's templates as the rows of one block: their values, then their weights (and
-    # squared values), so a patch's products take a slice, not a gather. The products see the
-    # block transposed, (K, S*S, 2n): the layout (and so the BLAS call) of a gather along a
-    # last axis, which the one-column products (a pruned pair) depend on bit for bit
+    # patches with the same number n of hypotheses are done together, a few at a time: their
+    # windows in one copy, their templates as the rows of one block (values, then weights, then
+    # squared values), the products batched. Each product sees its block transposed, (S*S, 2n):
+    # the layout (and so the BLAS call) of a gather along a last axis, which the one-column
+    # products (a pruned pair) depend on bit for bit
     pats, of_patch = np.unique(which, return_inverse=True)
     order = np.argsort(of_patch.ravel(), kind="stable")  # hypotheses patch by patch
     counts = np.bincount(of_patch.ravel(), minlength=len(pats))
     starts = np.cumsum(counts) - counts
     parts = (vals, w4) if known is None else (vals, w4, qq)
-    m = len(parts)
-    rows = np.empty((m * r_n, k_n, s * s), np.float32)
-    for i0, n in zip(starts, counts):
-        t = tix[order[i0:i0 + n]]
-        for i, x in enumerate(parts):
-            rows[m * i0 + i * n:m * i0 + (i + 1) * n] = x[t].reshape(n, k_n, s * s)
+    m, hw = len(parts), sh * sw
+    step = max(1, _BATCH_FLOATS // (k_n * o * hw))
 
-    def back(x):  # (K, O, n) -> (n, K, O)
-        return x.transpose(2, 0, 1)
+    def back(x, lo, hi):  # (B, K, O, columns lo..hi) -> (B, hi - lo, K, O)
+        return x[..., lo:hi].transpose(0, 3, 1, 2)
 
-    for p, i0, n in zip(pats, starts, counts):
-        sel = order[i0:i0 + n]
-        c0 = m * i0
-        patch = np.asarray(patches[p], np.float32)
-        win = sliding_window_view(patch, (s, s), axis=(1, 2)).reshape(k_n, o, s * s)
-        vw = rows[c0:c0 + 2 * n].transpose(1, 2, 0)  # (K, S*S, 2n): values, then weights
-        ab = _small_matmul(win, vw)  # (K, O, 2n)
-        a[sel], b[sel] = back(ab[..., :n]), back(ab[..., n:])
-        # the squared windows: the same float products as windows of the squared patch
-        b2[sel] = back(_small_matmul(win * win, vw[..., n:]))
-        if known is not None:
-            kw = sliding_window_view(np.asarray(known[p], np.float32), (s, s)).reshape(1, o, s * s)
-            wvq = np.concatenate([rows[c0 + n:c0 + 2 * n], rows[c0:c0 + n], rows[c0 + 2 * n:c0 + 3 * n]])
-            kk = _small_matmul(kw, wvq.transpose(1, 2, 0))  # (K, O, 3n): weights, values, squares
-            nn[sel], sq[sel], qsq[sel] = back(kk[..., :n]), back(kk[..., n:2 * n]), back(kk[..., 2 * n:])
+    for n in np.unique(counts):
+        same = np.flatnonzero(counts == n)
+        for bp in (same[i:i + step] for i in range(0, len(same), step)):
+            sel = order[starts[bp][:, None] + np.arange(n)]  # (B, n) hypotheses of each patch
+            rows = np.empty((len(bp), m * n, k_n, hw), np.float32)
+            for i, x in enumerate(parts):
+                rows[:, i * n:(i + 1) * n] = x[tix[sel]].reshape(len(bp), n, k_n, hw)
+            win = sliding_window_view(np.asarray(patches[pats[bp]], np.float32), (sh, sw), axis=(2, 3))
+            win = win.reshape(len(bp), k_n, o, hw)
+            vw = rows[:, :2 * n].transpose(0, 2, 3, 1)  # (B, K, S*S, 2n): values, then weights
+            ab = _small_matmul(win, vw)  # (B, K, O, 2n)
+            a[sel], b[sel] = back(ab, 0, n), back(ab, n, 2 * n)
+            # the squared windows: the same float products as windows of the squared patch
+            b2[sel] = back(_small_matmul(win * win, vw[..., n:]), 0, n)
+            if known is not None:
+                kw = sliding_window_view(np.asarray(known[pats[bp]], np.float32), (sh, sw), axis=(1, 2))
+                wvq = np.concatenate([rows[:, n:2 * n], rows[:, :n], rows[:, 2 * n:]], axis=1)
+                # (B, K, O, 3n): weights, values, squares
+                kk = _small_matmul(kw.reshape(len(bp), 1, o, hw), wvq.transpose(0, 2, 3, 1))
+                nn[sel], sq[sel], qsq[sel] = back(kk, 0, n), back(kk, n, 2 * n), back(kk, 2 * n, 3 * n)
     shape = (r_n, k_n, span, span)
     a, b, b2 = a.reshape(shape), b.reshape(shape), b2.reshape(shape)
-    if known is None:
-        nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, w4, qq))
+    if known is None:  # the support of the weight shared by the channels: summed once
+        nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
-    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4 if known is None else w4[tix], min_var=min_var,
-                             map_partly_known=known is not None)
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4[tix], min_var=min_var, map_partly_known=known is not None)
 
 
 def _squared_values(vals: np.ndarray, w4: np.ndarray) -> np.ndarray:
@@ -258,8 +281,9 @@ def _squared_values(vals: np.ndarray, w4: np.ndarray) -> np.ndarray:
     vals = np.asarray(vals, np.float32)
     # divided everywhere, then zeroed: a masked ``np.divide(where=)`` runs element by element,
     # several times slower, for the same correctly rounded quotients
+    qq = vals * vals
     with np.errstate(divide="ignore", invalid="ignore"):
-        qq = np.divide(vals * vals, w4)
+        np.divide(qq, w4, out=qq)
     np.copyto(qq, 0.0, where=~(w4 > 1e-6))
     return qq
 
@@ -288,17 +312,17 @@ def _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, *, min_var: float, map_partly_k
 
 
 def _small_matmul(x: np.ndarray, y: np.ndarray, max_work: int = 1 << 18) -> np.ndarray:
-    """``x @ y`` over (B, M, N) x (B, N, L), in chunks of the inner axis.
+    """``x @ y`` over (..., M, N) x (..., N, L), in chunks of the inner axis.
 
     Each product is kept below ``max_work`` multiply-adds: OpenBLAS runs such small
     products on the calling thread, while larger ones wake its thread pool, whose
     start-up and spinning cost several times the product itself at these sizes (and
     oversubscribes cores already used by a process pool).
     """
-    step = max(64, max_work // max(1, x.shape[1] * y.shape[2]))
-    out = np.matmul(x[..., :step], y[:, :step])
-    for i in range(step, x.shape[2], step):
-        out += np.matmul(x[..., i:i + step], y[:, i:i + step])
+    step = max(64, max_work // max(1, x.shape[-2] * y.shape[-1]))
+    out = np.matmul(x[..., :step], y[..., :step, :])
+    for i in range(step, x.shape[-1], step):
+        out += np.matmul(x[..., i:i + step], y[..., i:i + step, :])
     return out
 
 
@@ -511,6 +535,10 @@ class GroupedMapSpectrum:
     scored under the query's valid mask, the marking classes under that mask times ``disc``
     (the ground within the reach the query saw markings at). One joint NCC over both groups.
 
+    The marking group is correlated over the bounding box of ``disc`` only (its templates are
+    zero outside it): templates cropped to the box on a canvas cropped by the same margins,
+    whose placements are the area group's (FFTs of about half the side at the finer levels).
+
     Parameters
     ----------
     layers : (C, H, W) float32, class-weighted map canvas.
@@ -523,14 +551,26 @@ class GroupedMapSpectrum:
         mark_idx, self.disc = marking
         self.mark = np.asarray(mark_idx)
         self.area = np.setdiff1d(np.arange(layers.shape[0]), self.mark)
-        self.specs = (MapSpectrum(layers[self.area], template_shape),
-                      MapSpectrum(layers[self.mark], template_shape))
-        self.out_shape = self.specs[0].out_shape
+        area = MapSpectrum(layers[self.area], template_shape)
+        self.out_shape = area.out_shape
+        rows, cols = np.flatnonzero(np.any(self.disc > 0, axis=1)), np.flatnonzero(np.any(self.disc > 0, axis=0))
+        if len(rows) == 0:  # no marking seen: the group is the whole template (its masks are zero)
+            rows, cols = np.arange(template_shape[0]), np.arange(template_shape[1])
+        #: the disc's bounding box in template pixels: rows, then columns
+        self.box = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+        r, c = self.box
+        oh, ow = self.out_shape
+        canvas = layers[self.mark, r.start:r.stop + oh - 1, c.start:c.stop + ow - 1]
+        self.specs = (area, MapSpectrum(canvas, (r.stop - r.start, c.stop - c.start)))
+
+    def marking_mask(self, mask: np.ndarray) -> np.ndarray:
+        """The marking group's mask(s): ``mask`` (..., h, w) times the disc, cropped to its box."""
+        return (mask * self.disc)[(Ellipsis,) + self.box]
 
     def variance(self, mask: np.ndarray) -> np.ndarray:
         """The map's variance under ``mask`` (h, w), each group under its own mask, (oh, ow);
         under each of a stack of masks (K, h, w), (K, oh, ow)."""
-        return map_variance(self.specs[0], mask) + map_variance(self.specs[1], mask * self.disc)
+        return map_variance(self.specs[0], mask) + map_variance(self.specs[1], self.marking_mask(mask))
 
     def ncc(self, templates: np.ndarray, masks: np.ndarray, var: np.ndarray) -> np.ndarray:
         """(K, oh, ow) joint NCC of (K, C, h, w) templates with one variance surface ``var``."""
@@ -545,5 +585,6 @@ class GroupedMapSpectrum:
     def _joint(self, templates: np.ndarray, masks: np.ndarray, var: np.ndarray, alone: bool = False) -> np.ndarray:
         """Both groups' numerators and query energies summed, over ``var`` ((1 or K), oh, ow)."""
         num_a, qe_a, n = _numerator(self.specs[0], templates[:, self.area], masks, alone)
-        num_m, qe_m, _ = _numerator(self.specs[1], templates[:, self.mark], masks * self.disc[None], alone)
+        marks = templates[:, self.mark][(Ellipsis,) + self.box]
+        num_m, qe_m, _ = _numerator(self.specs[1], marks, self.marking_mask(masks), alone)
         return _finish(num_a + num_m, qe_a + qe_m, n, var)
