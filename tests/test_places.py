@@ -1,5 +1,8 @@
-"""City-scale candidate places (bevclassic.retrieval.places): the shortlist is exact and finds the truth."""
+"""City-scale candidate places (bevclassic.retrieval.places): the shortlist is exact and finds the truth,
+and the harmonics' phases give the heading back."""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -13,31 +16,94 @@ from bevclassic.retrieval.pyramid import PyramidRetriever
 from test_retrieval import toy_town
 
 
-def _lattice_index(rng, n_side=30, stride=8.0, shape=(3, 4, 2)):
+def _lattice_index(rng, n_side=30, stride=8.0, shape=(3, 4, 3)):
     g = np.arange(n_side) * stride
     xy = np.stack(np.meshgrid(g + 100.0, g - 50.0, indexing="xy"), -1).reshape(-1, 2).astype(np.float32)
     desc = rng.normal(size=(len(xy),) + shape).astype(np.float32)
+    coef = (rng.normal(size=(len(xy),) + shape[:2] + (shape[2] - 1,))
+            + 1j * rng.normal(size=(len(xy),) + shape[:2] + (shape[2] - 1,))).astype(np.complex64)
     zeros = np.zeros(shape, np.float32)
-    return P.PlaceIndex(xy, desc, zeros, zeros + 1, np.arange(shape[0]))
+    return P.PlaceIndex(xy, desc, zeros, zeros + 1, np.arange(shape[0]), coef)
+
+
+def _query(rng, pi, rings):
+    mag = rng.normal(size=pi.desc.shape[1:]).astype(np.float32)
+    coef = (rng.normal(size=pi.coef.shape[1:]) + 1j * rng.normal(size=pi.coef.shape[1:])).astype(np.complex64)
+    coef[:, rings:] = 0
+    return P.QueryDescriptor(mag, coef, rings)
+
+
+def _block_best(pi, score, block, n):
+    b = np.floor((pi.xy - pi.xy.min(0)) / block).astype(int)
+    per_block = {}
+    for i in np.argsort(score, kind="stable"):
+        per_block.setdefault(tuple(b[i]), i)
+    return sorted(per_block.values(), key=lambda i: score[i])[:n], b
 
 
 def test_best_places_are_the_exact_nearest_one_per_block():
     rng = np.random.default_rng(0)
     pi = _lattice_index(rng)
-    q = rng.normal(size=pi.desc.shape[1:]).astype(np.float32)
     for rings, n, block in ((4, 25, 24.0), (2, 7, 40.0), (1, 10_000, 24.0)):
-        d2 = ((pi.desc[:, :, :rings] - q[None, :, :rings]) ** 2).sum((1, 2, 3))
-        np.testing.assert_allclose(pi.distances(q, rings), d2, rtol=1e-4, atol=1e-3)
+        q = _query(rng, pi, rings)
+        d2 = ((pi.desc[:, :, :rings] - q.mag[None, :, :rings]) ** 2).sum((1, 2, 3))
+        np.testing.assert_allclose(pi.distances(q.mag, rings), d2, rtol=1e-4, atol=1e-3)
         # brute force: the best place of every block, blocks ranked by it
-        b = np.floor((pi.xy - pi.xy.min(0)) / block).astype(int)
-        per_block = {}
-        for i in np.argsort(d2, kind="stable"):
-            per_block.setdefault(tuple(b[i]), i)
-        want = sorted(per_block.values(), key=lambda i: d2[i])[:n]
-        got = pi.best(q, rings, n, block)
+        want, b = _block_best(pi, d2, block, n)
+        got = pi.best(q, n, block)
         assert list(got) == want
         assert len({tuple(b[i]) for i in got}) == len(got)  # one per block
-    assert len(pi.best(q, 4, 10_000, 24.0)) == 10 * 10  # 240 m square, 24 m blocks: every block once
+    assert len(pi.best(_query(rng, pi, 4), 10_000, 24.0)) == 10 * 10  # 240 m square, 24 m blocks: every block once
+
+
+def test_phase_distance_is_what_the_magnitudes_miss():
+    rng = np.random.default_rng(1)
+    pi = _lattice_index(rng)
+    q = _query(rng, pi, 3)
+    k = np.arange(1, pi.coef.shape[-1] + 1)
+    # a query that is place 7 turned by 40 deg has the place's magnitudes and no phase distance;
+    # brute force over a fine heading lattice for the others
+    turned = pi.coef[7] * np.exp(1j * k * math.radians(40.0))
+    turned[:, 3:] = 0
+    q7 = P.QueryDescriptor(q.mag, turned.astype(np.complex64), 3)
+    idx = np.arange(50)
+    d = pi.phase_distances(q7, idx)
+    assert d[7] < 1e-3 * d.mean()
+    yaws = np.linspace(0, 2 * np.pi, 3600, endpoint=False)
+    a = pi.coef[idx][:, :, :3]
+    for qq, got in ((q7, d), (q, pi.phase_distances(q, idx))):
+        qc = qq.coef[:, :3]
+        full = np.array([(np.abs(a - np.exp(-1j * k * y) * qc) ** 2).sum((1, 2, 3)) for y in yaws]).min(0)
+        mags = ((np.abs(a) - np.abs(qc)) ** 2).sum((1, 2, 3))
+        np.testing.assert_allclose(got, full - mags, rtol=0.02, atol=0.05 * float(np.median(full - mags)))
+    # the shortlist with phases: magnitudes + weight x phase distance over the pool, one per block
+    w, pool = 0.5, 300
+    d2 = pi.distances(q.mag, 3)
+    part = np.argsort(d2, kind="stable")[:pool]
+    score = np.full(len(d2), np.inf)
+    score[part] = d2[part] + w * pi.phase_distances(q, part)
+    want, _ = _block_best(pi, score, 24.0, 20)
+    assert list(pi.best(q, 20, 24.0, phase_weight=w, pool=pool)) == want
+    assert list(pi.best(q, 20, 24.0, phase_weight=w, pool=pool)) != list(pi.best(q, 20, 24.0))
+
+
+def test_heading_indices_are_the_best_maxima_and_their_neighbours():
+    yaws = np.arange(36) * (2 * np.pi / 36)
+    prof = np.stack([np.cos(yaws - yaws[5]) + 0.5 * np.cos(2 * (yaws - yaws[5])),  # maxima at 5 and 23
+                     np.cos(yaws - yaws[35])])  # one maximum, at 35
+    h = P.heading_indices(prof, 2, 1)
+    assert h.shape == (2, 6)
+    assert list(h[0]) == [4, 5, 6, 22, 23, 24]
+    assert list(h[1]) == [34, 35, 0, 34, 35, 0]  # a single maximum is repeated
+    # the matched filter restricted to those headings is the full one's subset
+    rng = np.random.default_rng(2)
+    templates = rng.normal(size=(36, 2, 5, 5)).astype(np.float32)
+    coarse = rng.normal(size=(2, 20, 20)).astype(np.float32)
+    corners = [(0, 0), (3, 7)]
+    full = P.local_matched_filter(templates, coarse, corners, 3)
+    some = P.local_matched_filter(templates, coarse, corners, 3, h)
+    for p in range(2):
+        np.testing.assert_allclose(some[p], full[p][h[p]], rtol=1e-5, atol=1e-5)
 
 
 def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
@@ -48,16 +114,23 @@ def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
     blocks = len(np.unique(index.places._blocks(cfg.place_separation_m)))
     poses = [Pose2D(203.0, 196.0, 0.7), Pose2D(120.0, 260.0, -2.0), Pose2D(300.0, 110.0, 2.5),
              Pose2D(80.0, 90.0, 1.2), Pose2D(250.0, 320.0, -0.4), Pose2D(150.0, 150.0, 3.0)]
-    ranks = []
+    ranks, errs = [], []
     for pose in poses:
         (qc,) = F.query_pyramid(render_query(town, pose, EgoFrame((200, 200), 0.5)), r.specs,
                                 edge_sigma_m=cfg.coarse_edge_sigma_m, resolutions=[cfg.coarse_resolution])
-        qd, rings = P.query_descriptor(qc, index.places, r.specs, radius_m=cfg.radius_m,
-                                       min_coverage=cfg.place_min_coverage)
-        assert rings == cfg.place_rings  # a full disc of map: every ring observed
-        best = index.places.best(qd, rings, blocks, cfg.place_separation_m)
+        qd = P.query_descriptor(qc, index.places, r.specs, radius_m=cfg.radius_m,
+                                min_coverage=cfg.place_min_coverage)
+        assert qd.rings == cfg.place_rings  # a full disc of map: every ring observed
+        best = index.places.best(qd, blocks, cfg.place_separation_m)
         near = np.hypot(*(index.places.xy[best] - [pose.x, pose.y]).T) <= cfg.place_separation_m / 2
         ranks.append(int(np.flatnonzero(near)[0]))
+        # the phases give the heading back: at the place nearest the truth one of the two best
+        # modes of the heading profile is the true heading (the other is often its reverse)
+        at = np.argmin(np.hypot(*(index.places.xy - [pose.x, pose.y]).T))[None]
+        yaws = np.arange(360) * (np.pi / 180)
+        modes = P.heading_indices(index.places.heading_profiles(qd, at, yaws), 2, 0)[0]
+        errs.append(min(abs(math.remainder(yaws[m] - pose.yaw, 2 * np.pi)) for m in modes))
     # of the ~290 blocks of the town (a random ranking puts the truth's ~145th), the truth's
     # block is the best for most poses and among the best 64 for all
     assert blocks > 250 and sum(k == 0 for k in ranks) >= 5 and max(ranks) < 64, ranks
+    assert max(errs) < math.radians(10), np.degrees(errs)

@@ -26,7 +26,8 @@ import numpy as np
 from ..raster import MARKING_CLASSES
 from . import _features as F
 
-__all__ = ["PlaceIndex", "build_places", "query_descriptor", "local_matched_filter"]
+__all__ = ["PlaceIndex", "QueryDescriptor", "build_places", "query_descriptor", "heading_indices",
+           "local_matched_filter"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,6 +41,8 @@ class PlaceIndex:
         z-scored per dimension and scaled by the square root of the channel weight
     mean, std : (C, R, H+1) float32 statistics used to z-score
     channels : (C,) int, the retriever channels described
+    coef : (N, C, R, H) complex64 or None, the harmonics 1..H themselves (their phases give
+        the heading), divided by the ``std`` of their magnitudes and scaled like ``desc``
     """
 
     xy: np.ndarray
@@ -47,6 +50,7 @@ class PlaceIndex:
     mean: np.ndarray
     std: np.ndarray
     channels: np.ndarray
+    coef: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
     def inside(self, window) -> "PlaceIndex":
@@ -54,29 +58,60 @@ class PlaceIndex:
         m = (self.xy[:, 0] >= x0) & (self.xy[:, 0] <= x1) & (self.xy[:, 1] >= y0) & (self.xy[:, 1] <= y1)
         if m.all():
             return self
-        return PlaceIndex(self.xy[m], self.desc[m], self.mean, self.std, self.channels)
+        return PlaceIndex(self.xy[m], self.desc[m], self.mean, self.std, self.channels,
+                          None if self.coef is None else self.coef[m])
 
-    def best(self, q: np.ndarray, rings: int, n: int, block_m: float) -> np.ndarray:
-        """Indices of the ``n`` places most similar to descriptor ``q`` (C, R, H+1) over its first
-        ``rings`` rings, at most one per ``block_m`` square block of the map, most similar first.
+    def best(self, q: "QueryDescriptor", n: int, block_m: float, *, phase_weight: float = 0.0,
+             pool: int = 0) -> np.ndarray:
+        """Indices of the ``n`` places most similar to query descriptor ``q`` over its observed
+        rings, at most one per ``block_m`` square block of the map, most similar first.
 
         Neighbouring places of one street look alike, so the nearest places in descriptor
         space crowd around a few spots; one per block spreads the same budget over ``n``
         distinct spots. The distances are exact (a matrix-vector product over all places).
+        With ``phase_weight > 0`` the best ``pool`` places by magnitude are ranked again by
+        magnitude distance plus ``phase_weight`` times their :meth:`phase_distances` (the
+        magnitudes cannot tell a scene from one with its rings turned against each other).
         """
-        d2 = self.distances(q, rings)
-        blocks = self._blocks(block_m)
+        d2 = self.distances(q.mag, q.rings)
+        m = len(d2)
+        if phase_weight > 0 and self.coef is not None and 0 < pool < m:
+            part = np.argpartition(d2, pool - 1)[:pool]
+            d2 = d2[part] + phase_weight * self.phase_distances(q, part)
+        else:
+            part = np.arange(m)
+        blocks = self._blocks(block_m)[part]
         m = len(d2)
         take = min(m, 32 * n)
         while True:
-            part = np.argpartition(d2, take - 1)[:take] if take < m else np.arange(m)
-            part = part[np.argsort(d2[part], kind="stable")]
-            _, first = np.unique(blocks[part], return_index=True)
+            sub = np.argpartition(d2, take - 1)[:take] if take < m else np.arange(m)
+            sub = sub[np.argsort(d2[sub], kind="stable")]
+            _, first = np.unique(blocks[sub], return_index=True)
             if len(first) >= n or take == m:
                 break
             take = min(m, 4 * take)
         first.sort()
-        return part[first[:n]]
+        return part[sub[first[:n]]]
+
+    def heading_profiles(self, q: "QueryDescriptor", idx: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+        """(len(idx), len(yaws)) ``Re sum_{c,r,k>=1} a_place conj(a_query) e^{i k yaw}``: how well
+        the query turned by each heading matches each place's harmonics.
+
+        Rotating the scene by ``yaw`` multiplies harmonic ``k`` by ``exp(-i k yaw)``
+        (:mod:`~bevclassic.retrieval.descriptors`), so the profile peaks at the heading that
+        lines the query's phases up with the place's."""
+        c = self.coef[idx]
+        per_k = c.reshape(len(idx), -1, c.shape[-1]).transpose(2, 0, 1) @ np.conj(q.coef).reshape(-1, c.shape[-1]).T[..., None]
+        k = np.arange(1, self.coef.shape[-1] + 1)
+        return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
+
+    def phase_distances(self, q: "QueryDescriptor", idx: np.ndarray) -> np.ndarray:
+        """(len(idx),) the part of the complex distance ``min_yaw |a_place - e^{-ik yaw} a_query|^2``
+        of harmonics ``k >= 1`` that the magnitudes do not see: ``2 (sum |a_p| |a_q| - max_yaw profile)``,
+        0 when one heading lines every phase up. The maximum is taken over 36 headings."""
+        prof = self.heading_profiles(q, idx, np.arange(36) * (2 * np.pi / 36))
+        mags = np.abs(self.coef[idx]).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
+        return 2.0 * np.maximum(mags - prof.max(1), 0.0)
 
     def distances(self, q: np.ndarray, rings: int) -> np.ndarray:
         """(N,) squared distance of every place to descriptor ``q`` over its first ``rings`` rings."""
@@ -99,13 +134,14 @@ class PlaceIndex:
         return self._cache[key]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {"places_xy": self.xy, "places_desc": self.desc, "places_mean": self.mean,
-                "places_std": self.std, "places_channels": self.channels}
+        out = {"places_xy": self.xy, "places_desc": self.desc, "places_mean": self.mean,
+               "places_std": self.std, "places_channels": self.channels}
+        return out if self.coef is None else {**out, "places_coef": self.coef}
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "PlaceIndex":
         return cls(a["places_xy"], a["places_desc"], a["places_mean"], a["places_std"],
-                   np.asarray(a["places_channels"]))
+                   np.asarray(a["places_channels"]), a.get("places_coef"))
 
 
 def place_channels(specs) -> np.ndarray:
@@ -144,48 +180,97 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
     vspec = sfft.fft2(valid, s=shape, workers=1)
     known = np.stack([np.real(sfft.ifft2(vspec * kspec[r, 0], workers=1))[sel] for r in range(rings)])
     known = np.maximum(known, 1e-3)  # (R, ni, nj)
-    desc = np.empty((len(ii), len(jj), len(chans), rings, harmonics + 1), np.float32)
+    coef = np.empty((len(ii), len(jj), len(chans), rings, harmonics + 1), np.complex64)
     for a, ci in enumerate(chans):
         cspec = sfft.fft2(canvas.channels[ci] * valid, s=shape, workers=1)
         for r in range(rings):
             for k in range(harmonics + 1):
-                desc[:, :, a, r, k] = np.abs(sfft.ifft2(cspec * kspec[r, k], workers=1)[sel]) / known[r]
-    desc = desc.reshape(len(ii) * len(jj), len(chans), rings, harmonics + 1)
+                coef[:, :, a, r, k] = sfft.ifft2(cspec * kspec[r, k], workers=1)[sel] / known[r]
+    coef = coef.reshape(len(ii) * len(jj), len(chans), rings, harmonics + 1)
+    desc = np.abs(coef)
     xy = np.stack(np.meshgrid(bx0 + jj * res, by1 - ii * res, indexing="xy"), -1).reshape(-1, 2)
     mean = desc.mean(0)
     std = np.maximum(desc.std(0), 1e-3)
     w = np.sqrt(np.array([specs[c].weight for c in chans], np.float32))[:, None, None]
     z = ((desc - mean) / std * w).astype(np.float32)
+    c = (coef[..., 1:] / std[..., 1:] * w).astype(np.complex64)
     return PlaceIndex(xy.astype(np.float32), z, mean.astype(np.float32), std.astype(np.float32),
-                      chans.astype(np.int64))
+                      chans.astype(np.int64), c)
+
+
+@dataclass(frozen=True)
+class QueryDescriptor:
+    """A query's descriptor, z-scored and scaled like the places' (:class:`PlaceIndex`).
+
+    Attributes
+    ----------
+    mag : (C, R, H+1) float32 z-scored harmonic magnitudes
+    coef : (C, R, H) complex64 harmonics 1..H, zero beyond ``rings``
+    rings : int, how many rings (from the centre) the query observed enough of
+    """
+
+    mag: np.ndarray
+    coef: np.ndarray
+    rings: int
 
 
 def query_descriptor(q: F.QueryPyramid, places: PlaceIndex, specs, *, radius_m: float,
-                     min_coverage: float) -> tuple[np.ndarray, int]:
-    """A query's ring descriptor (C, R, H+1), z-scored like the places, over its observed
-    pixels only, and how many rings (from the centre) it observed at least ``min_coverage`` of."""
+                     min_coverage: float) -> QueryDescriptor:
+    """A query's ring descriptor over its observed pixels only, and how many rings (from the
+    centre) it observed at least ``min_coverage`` of."""
     from .descriptors import _query_coefficients
 
     _, rings, nh = places.mean.shape
     coef, cover = _query_coefficients(q, radius_m, rings, nh - 1)
     ok = cover >= min_coverage
     n_ok = int(np.argmin(ok)) if not ok.all() else rings
-    d = np.abs(coef[places.channels]).astype(np.float32)
+    a = coef[places.channels]
     w = np.sqrt(np.array([specs[c].weight for c in places.channels], np.float32))[:, None, None]
-    return ((d - places.mean) / places.std * w).astype(np.float32), n_ok
+    mag = ((np.abs(a) - places.mean) / places.std * w).astype(np.float32)
+    c = (a[..., 1:] / places.std[..., 1:] * w).astype(np.complex64)
+    c[:, n_ok:] = 0
+    return QueryDescriptor(mag, c, n_ok)
 
 
-def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, span: int) -> np.ndarray:
+def heading_indices(profiles: np.ndarray, modes: int, spread: int) -> np.ndarray:
+    """(P, modes * (2 spread + 1)) lattice heading indices to test per place: the ``modes`` best
+    circular local maxima of each profile (:meth:`PlaceIndex.heading_profiles` on an even
+    lattice of headings) and ``spread`` lattice steps either side of each. A profile with fewer
+    maxima repeats its best; repeated indices are harmless (they score the same)."""
+    p = np.asarray(profiles)
+    n_y = p.shape[1]
+    is_max = (p >= np.roll(p, 1, 1)) & (p >= np.roll(p, -1, 1))
+    ranked = np.argsort(-np.where(is_max, p, -np.inf), axis=1, kind="stable")[:, :modes]
+    n_max = is_max.sum(1, keepdims=True)
+    ranked = np.where(np.arange(modes)[None] < n_max, ranked, ranked[:, :1])
+    steps = np.arange(-spread, spread + 1)
+    return ((ranked[:, :, None] + steps[None, None]) % n_y).reshape(len(p), -1)
+
+
+def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, span: int,
+                         headings: np.ndarray | None = None) -> np.ndarray:
     """Matched-filter scores of ``templates`` (R, K, S, S) on ``span x span`` offsets of the whitened
-    coarse canvas (K, H, W) from each top-left corner ``(r, c)`` in ``corners`` -> (P, R, span, span)."""
-    from numpy.lib.stride_tricks import sliding_window_view
+    coarse canvas (K, H, W) from each top-left corner ``(r, c)`` in ``corners`` -> (P, R, span, span);
+    with ``headings`` (P, m) only those templates per corner -> (P, m, span, span)."""
+    from numpy.lib.stride_tricks import as_strided
 
-    r_n, k_n, s, _ = templates.shape
-    t = templates.reshape(r_n, k_n * s * s).T  # (K S S, R)
-    out = np.empty((len(corners), r_n, span, span), np.float32)
+    from ..ncc import live_channels
+
+    # channels the query did not observe have all-zero templates: leaving them out is exact
+    live = live_channels(templates)
+    live = live if len(live) else np.array([0])
+    r_n, _, s, _ = templates.shape
+    k_n = len(live)
+    t = templates[:, live].reshape(r_n, k_n * s * s).T  # (K S S, R)
+    m = r_n if headings is None else headings.shape[1]
+    out = np.empty((len(corners), m, span, span), np.float32)
+    w = s + span - 1
     for p, (r0, c0) in enumerate(corners):
-        patch = np.asarray(coarse[:, r0:r0 + s + span - 1, c0:c0 + s + span - 1], np.float32)
-        win = sliding_window_view(patch, (s, s), axis=(1, 2))  # (K, span, span, S, S)
-        win = win.transpose(1, 2, 0, 3, 4).reshape(span * span, k_n * s * s)
-        out[p] = (win @ t).T.reshape(r_n, span, span)
+        patch = np.ascontiguousarray(coarse[live, r0:r0 + w, c0:c0 + w], np.float32)
+        st = patch.strides
+        # (span, span, K, S, S): the template-sized window at every offset (a view, copied by reshape)
+        win = as_strided(patch, (span, span, k_n, s, s), (st[1], st[2], st[0], st[1], st[2]), writeable=False)
+        win = win.reshape(span * span, k_n * s * s)
+        tp = t if headings is None else t[:, headings[p]]
+        out[p] = (win @ tp).T.reshape(m, span, span)
     return out

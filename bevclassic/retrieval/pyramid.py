@@ -309,6 +309,14 @@ class PyramidRetriever:
         place_candidates: int = 400
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
+        #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
+        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only)
+        place_phase_weight: float = option(0.5, ge=0.0)
+        place_phase_pool: int = option(40000, ge=1)
+        #: each place is correlated only at the ``place_headings`` best headings of its
+        #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
+        place_headings: int = option(2, ge=0)
+        place_heading_spread: int = option(1, ge=0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
 
@@ -487,12 +495,18 @@ class PyramidRetriever:
         (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`)."""
         cfg = self.config
         surface = np.full(pc.shape, -np.inf, np.float32)
-        qd, rings = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
-                                       min_coverage=cfg.place_min_coverage)
-        if rings == 0 or len(index.places.xy) == 0:
+        qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
+                                min_coverage=cfg.place_min_coverage)
+        if qd.rings == 0 or len(index.places.xy) == 0:
             return [], surface, C.cell_pool(surface, pc)
-        chosen = index.places.xy[index.places.best(qd, rings, cfg.place_candidates, cfg.place_separation_m)]
+        shortlist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
+                                      phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool)
+        chosen = index.places.xy[shortlist]
         yaws = C.yaw_grid(cfg.coarse_rotations)
+        heads = None
+        if cfg.place_headings > 0 and index.places.coef is not None:
+            heads = P.heading_indices(index.places.heading_profiles(qd, shortlist, yaws), cfg.place_headings,
+                                      cfg.place_heading_spread)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = support
         vals, wts = F.templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
@@ -500,20 +514,28 @@ class PyramidRetriever:
         q = _matched_templates(vals, wts, weights, active, groups)
         t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
         span = 2 * t + 1
-        centres = [pc.index_of(xy) for xy in chosen]
-        centres = [(int(np.clip(i, t, pc.shape[0] - 1 - t)), int(np.clip(j, t, pc.shape[1] - 1 - t)))
-                   for i, j in centres]
+        ox, oy = pc.origin
+        ci = np.clip(np.round((oy - chosen[:, 1].astype(float)) / pc.resolution), t, pc.shape[0] - 1 - t).astype(int)
+        cj = np.clip(np.round((chosen[:, 0].astype(float) - ox) / pc.resolution), t, pc.shape[1] - 1 - t).astype(int)
         # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
-        vol = P.local_matched_filter(q, index.coarse, [(i - t, j - t) for i, j in centres], span)
+        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads)
+        best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
+        off = np.arange(span) - t
+        np.maximum.at(surface, ((ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1),
+                                (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)), best)
+        at = best.argmax(1)
         sep = math.radians(cfg.heading_separation_deg)
         pairs = []
-        for (ci, cj), v in zip(centres, vol):
-            best = v.max(0)
-            view = surface[ci - t:ci + t + 1, cj - t:cj + t + 1]
-            np.maximum(view, best, out=view)
-            a, b = divmod(int(np.argmax(best)), span)
-            for yaw, s in C.heading_modes(v[:, a, b], yaws, cfg.headings_per_peak, min_separation=sep):
-                pairs.append((s, ci - t + a, cj - t + b, yaw))
+        # only the best max_pairs pairs are kept, and they come from the max_pairs places that score best
+        for p in np.argsort(-best.max(1), kind="stable")[:cfg.max_pairs]:
+            a, b = divmod(int(at[p]), span)
+            profile = vol[p, :, a, b]
+            if heads is not None:  # headings not tested cannot be modes
+                profile = np.full(len(yaws), -np.inf, np.float32)
+                profile[heads[p]] = vol[p, :, a, b]
+            for yaw, s in C.heading_modes(profile, yaws, cfg.headings_per_peak, min_separation=sep):
+                if np.isfinite(s):
+                    pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
         return pairs, surface, C.cell_pool(surface, pc)
 
     def _refine(self, query, qf, qz, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active,
