@@ -95,14 +95,19 @@ def test_heading_indices_are_the_best_maxima_and_their_neighbours():
     assert h.shape == (2, 6)
     assert list(h[0]) == [4, 5, 6, 22, 23, 24]
     assert list(h[1]) == [34, 35, 0, 34, 35, 0]  # a single maximum is repeated
-    # the matched filter restricted to those headings is the full one's subset
+    # the matched filter is the direct sum (a channel the query did not observe has a zero
+    # template and is left out), and restricted to those headings the full one's subset
     rng = np.random.default_rng(2)
-    templates = rng.normal(size=(36, 2, 5, 5)).astype(np.float32)
-    coarse = rng.normal(size=(2, 20, 20)).astype(np.float32)
+    templates = rng.normal(size=(36, 3, 5, 5)).astype(np.float32)
+    templates[:, 1] = 0
+    coarse = rng.normal(size=(3, 20, 20)).astype(np.float32)
     corners = [(0, 0), (3, 7)]
     full = P.local_matched_filter(templates, coarse, corners, 3)
     some = P.local_matched_filter(templates, coarse, corners, 3, h)
-    for p in range(2):
+    for p, (r0, c0) in enumerate(corners):
+        direct = np.array([[[(coarse[:, r0 + a:r0 + a + 5, c0 + b:c0 + b + 5] * t).sum() for b in range(3)]
+                            for a in range(3)] for t in templates])
+        np.testing.assert_allclose(full[p], direct, rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(some[p], full[p][h[p]], rtol=1e-5, atol=1e-5)
 
 

@@ -11,10 +11,13 @@ distance is over the ring prefix it did observe). Marking channels are not used:
 perception sees paint only near the car, so its ring means far out would be biased low.
 
 :meth:`PlaceIndex.best` ranks every place by its exact distance to the query (one
-matrix-vector product; at 25 km^2 390,000 places x 60 dimensions) and keeps the best
-place of each block of the map, so the candidates are distinct spots rather than the
-neighbours of one street. Only those then go to the coarse matched filter, over a few
-metres around each, with every heading (:func:`local_matched_filter`).
+matrix-vector product; at 25 km^2 390,000 places x 60 dimensions), ranks the best of them
+again with the distance their harmonics' *phases* add (the magnitudes cannot tell a
+junction from one with its rings turned against each other), and keeps the best place of
+each block of the map, so the candidates are distinct spots rather than the neighbours of
+one street. The phases also give each place's heading (:meth:`PlaceIndex.heading_profiles`):
+the coarse matched filter then scores a few metres around each place at only its best
+headings (:func:`heading_indices`, :func:`local_matched_filter`) instead of all of them.
 """
 from __future__ import annotations
 
@@ -252,8 +255,6 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     """Matched-filter scores of ``templates`` (R, K, S, S) on ``span x span`` offsets of the whitened
     coarse canvas (K, H, W) from each top-left corner ``(r, c)`` in ``corners`` -> (P, R, span, span);
     with ``headings`` (P, m) only those templates per corner -> (P, m, span, span)."""
-    from numpy.lib.stride_tricks import as_strided
-
     from ..ncc import live_channels
 
     # channels the query did not observe have all-zero templates: leaving them out is exact
@@ -268,8 +269,9 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     for p, (r0, c0) in enumerate(corners):
         patch = np.ascontiguousarray(coarse[live, r0:r0 + w, c0:c0 + w], np.float32)
         st = patch.strides
-        # (span, span, K, S, S): the template-sized window at every offset (a view, copied by reshape)
-        win = as_strided(patch, (span, span, k_n, s, s), (st[1], st[2], st[0], st[1], st[2]), writeable=False)
+        # (span, span, K, S, S): the template-sized window at every offset (a view, copied by
+        # reshape; the ndarray constructor costs a tenth of as_strided, which adds up over places)
+        win = np.ndarray((span, span, k_n, s, s), np.float32, patch, 0, (st[1], st[2], st[0], st[1], st[2]))
         win = win.reshape(span * span, k_n * s * s)
         tp = t if headings is None else t[:, headings[p]]
         out[p] = (win @ tp).T.reshape(m, span, span)

@@ -305,14 +305,14 @@ class PyramidRetriever:
         place_harmonics: int = 2
         place_stride_m: float = 8.0
         #: the ``place_candidates`` places nearest in descriptor space, one per
-        #: ``place_separation_m`` block, correlated over +-``place_search_m`` with every coarse heading
-        place_candidates: int = 400
+        #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below)
+        place_candidates: int = 600
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
         #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only)
         place_phase_weight: float = option(0.5, ge=0.0)
-        place_phase_pool: int = option(40000, ge=1)
+        place_phase_pool: int = option(20000, ge=1)
         #: each place is correlated only at the ``place_headings`` best headings of its
         #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
         place_headings: int = option(2, ge=0)
