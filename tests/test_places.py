@@ -139,3 +139,38 @@ def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
     # block is the best for most poses and among the best 64 for all
     assert blocks > 250 and sum(k == 0 for k in ranks) >= 5 and max(ranks) < 64, ranks
     assert max(errs) < math.radians(10), np.degrees(errs)
+
+
+def test_rescored_place_pairs_start_the_refine_at_the_fine_pose():
+    # the rescore replaces the coarse order and the 4 m lattice pose by the fine level's NCC and its
+    # refined pose: the best pair is the truth to under half a coarse pixel and a coarse heading step
+    town = toy_town(seed=3, size_m=400.0)
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    on = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0))
+    off = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_rescore_pairs=0))
+    mi = on.prepare_map(town)
+    poses = [Pose2D(203.0, 196.0, 0.7), Pose2D(120.0, 261.0, -2.0), Pose2D(301.0, 110.0, 2.5)]
+    for pose in poses:
+        q = render_query(town, pose, EgoFrame((200, 200), 0.5))
+        res_on, res_off = (r.retrieve(q, r.view(mi, grid)) for r in (on, off))
+        x, y, yaw = res_on.debug["pair_poses"][0]
+        assert math.hypot(x - pose.x, y - pose.y) < 1.5 and abs(math.remainder(yaw - pose.yaw, 2 * np.pi)) < 0.05
+        assert res_on.debug["pairs"] <= on.config.max_pairs
+        # without it the pairs sit on the coarse lattice (multiples of 4 m from its origin)
+        xo, yo, _ = res_off.debug["pair_poses"][0]
+        lattice = np.array(res_off.debug["pair_poses"])[:, :2] - [xo, yo]
+        np.testing.assert_allclose(np.remainder(lattice + 1.0, 4.0), 1.0, atol=1e-6)
+        assert math.hypot(res_on.best.pose.x - pose.x, res_on.best.pose.y - pose.y) < 1.0
+
+
+def test_place_rescore_reach_is_bounded_by_the_fine_search():
+    import pytest
+
+    from bevclassic.config import from_mapping
+    from bevclassic.errors import ConfigError
+
+    with pytest.raises(ValueError, match="place_rescore_m"):
+        PyramidRetriever.Config(place_rescore_m=6.0)
+    PyramidRetriever.Config(place_rescore_m=6.0, fine_wide_pairs=2, fine_wide_search_m=6.0)
+    with pytest.raises(ConfigError, match="place_rescore_pairs"):
+        from_mapping(PyramidRetriever.Config, {"place_rescore_pairs": -1})

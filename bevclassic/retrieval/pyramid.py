@@ -319,6 +319,12 @@ class PyramidRetriever:
         place_heading_spread: int = option(1, ge=0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
+        #: the best ``place_rescore_pairs`` coarse pairs of the place search are scored again by the
+        #: fine level's masked NCC over +-``place_rescore_m`` and +-``place_rescore_span_deg``
+        #: (one step either side), and that score ranks them for the refine; 0: off
+        place_rescore_pairs: int = option(300, ge=0)
+        place_rescore_m: float = option(2.0, ge=0.0)
+        place_rescore_span_deg: float = option(5.0, ge=0.0)
 
         def __post_init__(self):
             if self.place_harmonics < 0:
@@ -329,6 +335,9 @@ class PyramidRetriever:
             for name in ("place_stride_m", "place_separation_m"):
                 if not getattr(self, name) > 0:
                     raise ValueError(f"{name} must be positive")
+            if self.place_rescore_m > (max(self.fine_search_m, self.fine_wide_search_m) if self.fine_wide_pairs > 0
+                                       else self.fine_search_m):
+                raise ValueError("place_rescore_m must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.coarse_rotations < 4:
@@ -452,7 +461,7 @@ class PyramidRetriever:
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
         if index.places is not None:
-            pairs, surface, coarse_cells = self._place_pairs(qc, index, pc, weights, active, support)
+            pairs, surface, coarse_cells = self._place_pairs(qc, qf, index, pc, weights, active, support)
         else:
             pairs, surface, coarse_cells = self._exhaustive_pairs(qc, index, pc, weights, active, support)
         pairs.sort(key=lambda p: -p[0])
@@ -490,9 +499,10 @@ class PyramidRetriever:
                 pairs.append((s, i, j, yaw))
         return pairs, surface, coarse_cells
 
-    def _place_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
+    def _place_pairs(self, qc, qf, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter around the places whose ring descriptors are nearest the query's
-        (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`)."""
+        (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); the best ``place_rescore_pairs``
+        pairs are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
         cfg = self.config
         surface = np.full(pc.shape, -np.inf, np.float32)
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
@@ -526,8 +536,10 @@ class PyramidRetriever:
         at = best.argmax(1)
         sep = math.radians(cfg.heading_separation_deg)
         pairs = []
-        # only the best max_pairs pairs are kept, and they come from the max_pairs places that score best
-        for p in np.argsort(-best.max(1), kind="stable")[:cfg.max_pairs]:
+        # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
+        # as many places that score best
+        wanted = cfg.place_rescore_pairs or cfg.max_pairs
+        for p in np.argsort(-best.max(1), kind="stable")[:wanted]:
             a, b = divmod(int(at[p]), span)
             profile = vol[p, :, a, b]
             if heads is not None:  # headings not tested cannot be modes
@@ -536,7 +548,33 @@ class PyramidRetriever:
             for yaw, s in C.heading_modes(profile, yaws, cfg.headings_per_peak, min_separation=sep):
                 if np.isfinite(s):
                     pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
+            if cfg.place_rescore_pairs and len(pairs) >= wanted:
+                break
+        if cfg.place_rescore_pairs > 0:
+            pairs = self._rescore_pairs(qf, index, pc, pairs, weights, active, support)
         return pairs, surface, C.cell_pool(surface, pc)
+
+    def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support):
+        """The best ``place_rescore_pairs`` coarse pairs, each scored again by the fine level's
+        masked NCC over +-``place_rescore_m`` at its heading and +-``place_rescore_span_deg``;
+        returned as pairs at that refined pose with that score (the coarse order is replaced).
+
+        At 4 m and with its wide softening the coarse filter ranks look-alikes of a city above
+        the truth; the 2 m NCC tells them apart far better, at a fraction of a full refine
+        per pair (``eval/results/city_scale_notes.md``, session 7)."""
+        cfg = self.config
+        pairs = sorted(pairs, key=lambda p: -p[0])[:cfg.place_rescore_pairs]
+        if not pairs:
+            return pairs
+        pf = index.positions("fine")
+        centres = pf.indices_of(pc.world([p[1] for p in pairs], [p[2] for p in pairs]))
+        span = cfg.place_rescore_span_deg
+        hyps = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
+                                  resolution=cfg.fine_resolution, search_m=cfg.place_rescore_m, span_deg=span,
+                                  step_deg=span if span > 0 else cfg.fine_step_deg)
+        ox, oy = pc.origin
+        # (score, fractional coarse row, column, heading): the refine starts from the refined pose
+        return [(h[0], (oy - h[3]) / pc.resolution, (h[2] - ox) / pc.resolution, h[4]) for h in hyps if h is not None]
 
     def _refine(self, query, qf, qz, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active,
                 support, sep):
