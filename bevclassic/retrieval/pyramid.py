@@ -306,7 +306,7 @@ class PyramidRetriever:
         place_stride_m: float = 8.0
         #: the ``place_candidates`` places nearest in descriptor space, one per
         #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below)
-        place_candidates: int = 600
+        place_candidates: int = 800
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
