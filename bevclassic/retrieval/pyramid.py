@@ -319,9 +319,10 @@ class PyramidRetriever:
         place_heading_spread: int = option(1, ge=0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
-        #: the best ``place_rescore_pairs`` coarse pairs of the place search are scored again by the
-        #: fine level's masked NCC over +-``place_rescore_m`` and +-``place_rescore_span_deg``
-        #: (one step either side), and that score ranks them for the refine; 0: off
+        #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
+        #: that score best) are scored again by the fine level's masked NCC over
+        #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
+        #: score ranks them for the refine; 0: off
         place_rescore_pairs: int = option(300, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
@@ -501,8 +502,8 @@ class PyramidRetriever:
 
     def _place_pairs(self, qc, qf, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter around the places whose ring descriptors are nearest the query's
-        (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); the best ``place_rescore_pairs``
-        pairs are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
+        (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); ``place_rescore_pairs`` pairs of
+        the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
         cfg = self.config
         surface = np.full(pc.shape, -np.inf, np.float32)
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
@@ -555,8 +556,8 @@ class PyramidRetriever:
         return pairs, surface, C.cell_pool(surface, pc)
 
     def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support):
-        """The best ``place_rescore_pairs`` coarse pairs, each scored again by the fine level's
-        masked NCC over +-``place_rescore_m`` at its heading and +-``place_rescore_span_deg``;
+        """The best ``place_rescore_pairs`` of ``pairs`` by coarse score, each scored again by the fine
+        level's masked NCC over +-``place_rescore_m`` at its heading and +-``place_rescore_span_deg``;
         returned as pairs at that refined pose with that score (the coarse order is replaced).
 
         At 4 m and with its wide softening the coarse filter ranks look-alikes of a city above
