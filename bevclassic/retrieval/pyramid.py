@@ -305,12 +305,27 @@ class PyramidRetriever:
         place_harmonics: int = 2
         place_stride_m: float = 8.0
         #: the ``place_candidates`` places nearest in descriptor space, one per
-        #: ``place_separation_m`` block, correlated over +-``place_search_m`` with every coarse heading
-        place_candidates: int = 400
+        #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below)
+        place_candidates: int = 800
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
+        #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
+        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only)
+        place_phase_weight: float = option(0.5, ge=0.0)
+        place_phase_pool: int = option(20000, ge=1)
+        #: each place is correlated only at the ``place_headings`` best headings of its
+        #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
+        place_headings: int = option(2, ge=0)
+        place_heading_spread: int = option(1, ge=0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
+        #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
+        #: that score best) are scored again by the fine level's masked NCC over
+        #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
+        #: score ranks them for the refine; 0: off
+        place_rescore_pairs: int = option(300, ge=0)
+        place_rescore_m: float = option(2.0, ge=0.0)
+        place_rescore_span_deg: float = option(5.0, ge=0.0)
 
         def __post_init__(self):
             if self.place_harmonics < 0:
@@ -321,6 +336,9 @@ class PyramidRetriever:
             for name in ("place_stride_m", "place_separation_m"):
                 if not getattr(self, name) > 0:
                     raise ValueError(f"{name} must be positive")
+            if self.place_rescore_m > (max(self.fine_search_m, self.fine_wide_search_m) if self.fine_wide_pairs > 0
+                                       else self.fine_search_m):
+                raise ValueError("place_rescore_m must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.coarse_rotations < 4:
@@ -444,7 +462,7 @@ class PyramidRetriever:
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
         if index.places is not None:
-            pairs, surface, coarse_cells = self._place_pairs(qc, index, pc, weights, active, support)
+            pairs, surface, coarse_cells = self._place_pairs(qc, qf, index, pc, weights, active, support)
         else:
             pairs, surface, coarse_cells = self._exhaustive_pairs(qc, index, pc, weights, active, support)
         pairs.sort(key=lambda p: -p[0])
@@ -482,17 +500,24 @@ class PyramidRetriever:
                 pairs.append((s, i, j, yaw))
         return pairs, surface, coarse_cells
 
-    def _place_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
+    def _place_pairs(self, qc, qf, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter around the places whose ring descriptors are nearest the query's
-        (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`)."""
+        (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); ``place_rescore_pairs`` pairs of
+        the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
         cfg = self.config
         surface = np.full(pc.shape, -np.inf, np.float32)
-        qd, rings = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
-                                       min_coverage=cfg.place_min_coverage)
-        if rings == 0 or len(index.places.xy) == 0:
+        qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
+                                min_coverage=cfg.place_min_coverage)
+        if qd.rings == 0 or len(index.places.xy) == 0:
             return [], surface, C.cell_pool(surface, pc)
-        chosen = index.places.xy[index.places.best(qd, rings, cfg.place_candidates, cfg.place_separation_m)]
+        shortlist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
+                                      phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool)
+        chosen = index.places.xy[shortlist]
         yaws = C.yaw_grid(cfg.coarse_rotations)
+        heads = None
+        if cfg.place_headings > 0 and index.places.coef is not None:
+            heads = P.heading_indices(index.places.heading_profiles(qd, shortlist, yaws), cfg.place_headings,
+                                      cfg.place_heading_spread)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = support
         vals, wts = F.templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
@@ -500,21 +525,57 @@ class PyramidRetriever:
         q = _matched_templates(vals, wts, weights, active, groups)
         t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
         span = 2 * t + 1
-        centres = [pc.index_of(xy) for xy in chosen]
-        centres = [(int(np.clip(i, t, pc.shape[0] - 1 - t)), int(np.clip(j, t, pc.shape[1] - 1 - t)))
-                   for i, j in centres]
+        ox, oy = pc.origin
+        ci = np.clip(np.round((oy - chosen[:, 1].astype(float)) / pc.resolution), t, pc.shape[0] - 1 - t).astype(int)
+        cj = np.clip(np.round((chosen[:, 0].astype(float) - ox) / pc.resolution), t, pc.shape[1] - 1 - t).astype(int)
         # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
-        vol = P.local_matched_filter(q, index.coarse, [(i - t, j - t) for i, j in centres], span)
+        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads)
+        best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
+        off = np.arange(span) - t
+        np.maximum.at(surface, ((ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1),
+                                (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)), best)
+        at = best.argmax(1)
         sep = math.radians(cfg.heading_separation_deg)
         pairs = []
-        for (ci, cj), v in zip(centres, vol):
-            best = v.max(0)
-            view = surface[ci - t:ci + t + 1, cj - t:cj + t + 1]
-            np.maximum(view, best, out=view)
-            a, b = divmod(int(np.argmax(best)), span)
-            for yaw, s in C.heading_modes(v[:, a, b], yaws, cfg.headings_per_peak, min_separation=sep):
-                pairs.append((s, ci - t + a, cj - t + b, yaw))
+        # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
+        # as many places that score best
+        wanted = cfg.place_rescore_pairs or cfg.max_pairs
+        for p in np.argsort(-best.max(1), kind="stable")[:wanted]:
+            a, b = divmod(int(at[p]), span)
+            profile = vol[p, :, a, b]
+            if heads is not None:  # headings not tested cannot be modes
+                profile = np.full(len(yaws), -np.inf, np.float32)
+                profile[heads[p]] = vol[p, :, a, b]
+            for yaw, s in C.heading_modes(profile, yaws, cfg.headings_per_peak, min_separation=sep):
+                if np.isfinite(s):
+                    pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
+            if cfg.place_rescore_pairs and len(pairs) >= wanted:
+                break
+        if cfg.place_rescore_pairs > 0:
+            pairs = self._rescore_pairs(qf, index, pc, pairs, weights, active, support)
         return pairs, surface, C.cell_pool(surface, pc)
+
+    def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support):
+        """The best ``place_rescore_pairs`` of ``pairs`` by coarse score, each scored again by the fine
+        level's masked NCC over +-``place_rescore_m`` at its heading and +-``place_rescore_span_deg``;
+        returned as pairs at that refined pose with that score (the coarse order is replaced).
+
+        At 4 m and with its wide softening the coarse filter ranks look-alikes of a city above
+        the truth; the 2 m NCC tells them apart far better, at a fraction of a full refine
+        per pair (``eval/results/city_scale_notes.md``, session 7)."""
+        cfg = self.config
+        pairs = sorted(pairs, key=lambda p: -p[0])[:cfg.place_rescore_pairs]
+        if not pairs:
+            return pairs
+        pf = index.positions("fine")
+        centres = pf.indices_of(pc.world([p[1] for p in pairs], [p[2] for p in pairs]))
+        span = cfg.place_rescore_span_deg
+        hyps = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
+                                  resolution=cfg.fine_resolution, search_m=cfg.place_rescore_m, span_deg=span,
+                                  step_deg=span if span > 0 else cfg.fine_step_deg)
+        ox, oy = pc.origin
+        # (score, fractional coarse row, column, heading): the refine starts from the refined pose
+        return [(h[0], (oy - h[3]) / pc.resolution, (h[2] - ox) / pc.resolution, h[4]) for h in hyps if h is not None]
 
     def _refine(self, query, qf, qz, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active,
                 support, sep):
