@@ -298,9 +298,10 @@ class PyramidRetriever:
         max_candidates: int = 10
         #: windows of at least this area (km^2; < 0: never) are searched at the best places
         #: by ring descriptor instead of exhaustively (a city map without window);
-        #: below ~10 km^2 the exhaustive search is as fast as needed and more accurate
+        #: below ~4 km^2 the exhaustive search is about as fast and as accurate, above it
+        #: its cost grows with the area and look-alikes outrank the truth more often
         #: (eval/results/city_scale.md)
-        place_search_min_km2: float = 10.0
+        place_search_min_km2: float = 4.0
         place_rings: int = 5
         place_harmonics: int = 2
         place_stride_m: float = 8.0
