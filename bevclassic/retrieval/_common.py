@@ -74,15 +74,20 @@ class Positions:
         """Nearest position (i, j) to a world point, clipped to the surface."""
         return self.indices_of([xy])[0]
 
-    def indices_of(self, xy) -> list[tuple[int, int]]:
-        """Nearest positions (i, j) to the world points ``xy`` (n, 2), clipped to the surface."""
+    def fractional(self, xy) -> tuple[np.ndarray, np.ndarray]:
+        """Fractional position indices (i, j) of the world points ``xy`` (n, 2): :meth:`world`'s inverse."""
         ox, oy = self.origin
         xy = np.asarray(xy, float).reshape(-1, 2)
-        if not np.isfinite(xy).all():  # rint would give INT_MIN silently
+        return (oy - xy[:, 1]) / self.resolution, (xy[:, 0] - ox) / self.resolution
+
+    def indices_of(self, xy) -> list[tuple[int, int]]:
+        """Nearest positions (i, j) to the world points ``xy`` (n, 2), clipped to the surface."""
+        if not np.isfinite(np.asarray(xy, float)).all():  # rint would give INT_MIN silently
             raise ValueError("Positions.indices_of: a point is not finite")
+        fi, fj = self.fractional(xy)
         # np.rint rounds halves to even, as round() does
-        i = np.clip(np.rint((oy - xy[:, 1]) / self.resolution), 0, self.shape[0] - 1).astype(int)
-        j = np.clip(np.rint((xy[:, 0] - ox) / self.resolution), 0, self.shape[1] - 1).astype(int)
+        i = np.clip(np.rint(fi), 0, self.shape[0] - 1).astype(int)
+        j = np.clip(np.rint(fj), 0, self.shape[1] - 1).astype(int)
         return list(zip(i.tolist(), j.tolist()))
 
     def cell(self, i: int, j: int) -> tuple[int, int]:

@@ -526,9 +526,8 @@ class PyramidRetriever:
         q = _matched_templates(vals, wts, weights, active, groups)
         t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
         span = 2 * t + 1
-        ox, oy = pc.origin
-        ci = np.clip(np.round((oy - chosen[:, 1].astype(float)) / pc.resolution), t, pc.shape[0] - 1 - t).astype(int)
-        cj = np.clip(np.round((chosen[:, 0].astype(float) - ox) / pc.resolution), t, pc.shape[1] - 1 - t).astype(int)
+        ci, cj = np.array(pc.indices_of(chosen), int).reshape(-1, 2).T
+        ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
         # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
         vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads)
         best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
@@ -574,9 +573,12 @@ class PyramidRetriever:
         hyps = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
                                   resolution=cfg.fine_resolution, search_m=cfg.place_rescore_m, span_deg=span,
                                   step_deg=span if span > 0 else cfg.fine_step_deg)
-        ox, oy = pc.origin
+        hyps = [h for h in hyps if h is not None]
+        if not hyps:
+            return []
+        fi, fj = pc.fractional([(h[2], h[3]) for h in hyps])
         # (score, fractional coarse row, column, heading): the refine starts from the refined pose
-        return [(h[0], (oy - h[3]) / pc.resolution, (h[2] - ox) / pc.resolution, h[4]) for h in hyps if h is not None]
+        return [(h[0], float(i), float(j), h[4]) for h, i, j in zip(hyps, fi, fj)]
 
     def _refine(self, query, qf, qz, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active,
                 support, sep):
