@@ -149,3 +149,46 @@ def test_valid_radius_is_the_farthest_valid_pixel_corner():
     one[0, 9] = True  # the top-right pixel: its far corner is the canvas corner
     assert valid_radius_m(one, EgoFrame((10, 10), 1.0)) == pytest.approx(math.hypot(5, 5))
     assert valid_radius_m(np.zeros((10, 10), bool), EgoFrame((10, 10), 1.0)) == 0.0
+
+
+@pytest.mark.parametrize("resolution", [0.5, 1.0, 2.0])
+def test_map_canvas_is_the_block_mean_of_the_window_and_the_known_mean_outside(resolution):
+    """The aligner's map canvas against a brute-force one: each canvas pixel the mean of the
+    window pixels it covers, the known mask where the window is, and each class' mean over the
+    known pixels outside it; canvases inside the window, over its edges and around all of it."""
+    from bevclassic.alignment._search import map_canvas
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import MapRaster
+
+    rng = np.random.default_rng(11)
+    wres = 0.5
+    wframe = MapFrame((100.0, 40.0, 161.0, 87.5), wres)  # 61 x 47.5 m: not whole 2 m pixels
+    layers = rng.random((3,) + wframe.shape) < np.array([0.2, 0.5, 0.05])[:, None, None]
+    window = MapRaster(layers, ("road", "lane_marking", "crosswalk"), wframe)
+    classes = ("crosswalk", "road")
+    f = int(round(resolution / wres))
+    for bounds in ((110.0, 50.0, 130.0, 70.0), (90.0, 30.0, 121.0, 61.0), (150.0, 80.0, 171.0, 97.0),
+                   (80.0, 20.0, 180.0, 100.0), (0.0, 0.0, 20.0, 20.0)):
+        got, known, frame = map_canvas(window, classes, bounds, resolution)
+        bx0, by0, bx1, by1 = frame.bounds
+        assert bx0 <= bounds[0] and by0 <= bounds[1] and bx1 >= bounds[2] and by1 >= bounds[3]
+        # the canvas at the window's resolution, zero outside the window, then block means
+        h, w = frame.shape
+        fine = np.zeros((len(classes), h * f, w * f))
+        inside = np.zeros((h * f, w * f), bool)
+        r0, c0 = int(round((by1 - wframe.bounds[3]) / wres)), int(round((wframe.bounds[0] - bx0) / wres))
+        src = layers[[window.classes.index(c) for c in classes]]
+        rs = slice(max(r0, 0), min(r0 + src.shape[1], h * f))
+        cs = slice(max(c0, 0), min(c0 + src.shape[2], w * f))
+        if rs.stop > rs.start and cs.stop > cs.start:
+            fine[:, rs, cs] = src[:, rs.start - r0:rs.stop - r0, cs.start - c0:cs.stop - c0]
+            inside[rs, cs] = True
+        block = fine.reshape(len(classes), h, f, w, f).mean(axis=(2, 4))
+        share = inside.reshape(h, f, w, f).mean(axis=(1, 3))
+        assert np.array_equal(known, share > 0.5)
+        ref = block.copy()
+        if known.any() and not known.all():
+            means = block[:, known].mean(axis=1)
+            ref = block + (1.0 - share)[None] * means[:, None, None]
+        assert got.dtype == np.float32 and got.shape == (len(classes), h, w)
+        np.testing.assert_allclose(got, ref, atol=1e-6)
