@@ -31,7 +31,8 @@ import scipy.fft as sfft
 
 __all__ = ["rspectrum", "padded_rfft2", "template_spectrum", "irfft2_head", "fast_shape", "normalise",
            "masked_ncc", "masked_ncc_local", "combine", "MapSpectrum", "joint_ncc", "joint_ncc_shared_var",
-           "joint_ncc_centre_var", "map_variance", "GroupedMapSpectrum", "channel_sum", "live_channels"]
+           "joint_ncc_centre_var", "map_variance", "GroupedMapSpectrum", "channel_sum", "live_channels",
+           "support_box"]
 
 # masked_ncc_local: floats of the map windows copied at once (a few MB: they stay in cache)
 _BATCH_FLOATS = 1 << 20
@@ -195,6 +196,10 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     k_n = vals.shape[1]
     groups = np.zeros(k_n, int) if wg.shape[1] == 1 else \
         np.arange(k_n) if groups is None else np.asarray(groups)
+    if groups.shape != (k_n,) or (k_n and not 0 <= groups.min() <= groups.max() < wg.shape[1]):
+        # a channel outside every group would be left at 0 without a word
+        raise ValueError(f"groups must give each of the {k_n} channels one of the {wg.shape[1]} weight groups, "
+                         f"got {groups.tolist()}")
     # only the templates these hypotheses use
     used, tix = np.unique(np.arange(len(which)) if template is None else template, return_inverse=True)
     tix = tix.ravel()
@@ -203,11 +208,10 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     # outside it every term is 0 (the marking group's disc is often a fifth of the template)
     for g in range(wg.shape[1]):
         chans = np.flatnonzero(groups == g)
-        support = np.any(wg[used, g] > 0, axis=0)
-        rows, cols = np.flatnonzero(support.any(axis=1)), np.flatnonzero(support.any(axis=0))
-        if len(chans) == 0 or len(rows) == 0:
+        box = support_box(np.any(wg[used, g] > 0, axis=0))
+        if len(chans) == 0 or box is None:
             continue  # no channel, or no support: flat, NCC 0
-        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        (r0, r1), (c0, c1) = ((b.start, b.stop) for b in box)
         out[:, chans] = _masked_ncc_box(
             patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which,
             vals[used[:, None], chans, r0:r1, c0:c1], wg[used, g:g + 1, r0:r1, c0:c1], tix, span=span,
@@ -274,6 +278,14 @@ def _masked_ncc_box(patches, which, vals, wts, tix, *, span, known, min_var):
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
     return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4[tix], min_var=min_var, map_partly_known=known is not None)
+
+
+def support_box(support: np.ndarray) -> tuple[slice, slice] | None:
+    """(rows, columns) slices of the bounding box of a 2-D boolean ``support``; None when empty."""
+    rows, cols = np.flatnonzero(support.any(axis=1)), np.flatnonzero(support.any(axis=0))
+    if not len(rows):
+        return None
+    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
 
 
 def _squared_values(vals: np.ndarray, w4: np.ndarray) -> np.ndarray:
@@ -553,11 +565,9 @@ class GroupedMapSpectrum:
         self.area = np.setdiff1d(np.arange(layers.shape[0]), self.mark)
         area = MapSpectrum(layers[self.area], template_shape)
         self.out_shape = area.out_shape
-        rows, cols = np.flatnonzero(np.any(self.disc > 0, axis=1)), np.flatnonzero(np.any(self.disc > 0, axis=0))
-        if len(rows) == 0:  # no marking seen: the group is the whole template (its masks are zero)
-            rows, cols = np.arange(template_shape[0]), np.arange(template_shape[1])
-        #: the disc's bounding box in template pixels: rows, then columns
-        self.box = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+        #: the disc's bounding box in template pixels: rows, then columns (no marking seen: the
+        #: whole template, whose marking masks are zero)
+        self.box = support_box(self.disc > 0) or (slice(0, template_shape[0]), slice(0, template_shape[1]))
         r, c = self.box
         oh, ow = self.out_shape
         canvas = layers[self.mark, r.start:r.stop + oh - 1, c.start:c.stop + ow - 1]

@@ -141,3 +141,16 @@ def test_masked_ncc_local_sums_each_group_over_its_weights_box(with_known):
     got = masked_ncc_local(patches, which, vals, w, span=span, groups=groups, known=known)
     assert np.abs(ref[:, 1]).max() > 0.05  # the small group is not flat
     np.testing.assert_allclose(got, ref, atol=1e-4)
+
+
+def test_masked_ncc_local_rejects_channels_outside_the_weight_groups():
+    # a channel whose group has no weights would silently score 0
+    rng = np.random.default_rng(6)
+    patches = rng.random((1, 3, 12, 12)).astype(np.float32)
+    w = np.ones((1, 2, 10, 10), np.float32)
+    vals = rng.random((1, 3, 10, 10)).astype(np.float32)
+    for groups in (np.array([0, 1, 2]), np.array([0, 1]), np.array([0, -1, 1])):
+        with pytest.raises(ValueError, match="groups"):
+            masked_ncc_local(patches, np.array([0]), vals, w, span=3, groups=groups)
+    ok = masked_ncc_local(patches, np.array([0]), vals, w, span=3, groups=np.array([0, 1, 1]))
+    assert ok.shape == (1, 3, 3, 3) and np.isfinite(ok).all() and np.abs(ok).max() > 0

@@ -500,7 +500,7 @@ class CorrelationAligner:
         #: (metres, in x and in y) are searched on one map canvas covering all their windows: at
         #: level 1 most such pairs lie 4-5 m apart (the level-0 peak spacing), so two windows are
         #: mostly the same ground and a canvas for both costs little more than one for either
-        #: (0 = each on its own: main's search before session 7, bit for bit)
+        #: (0 = each hypothesis on its own canvas)
         shared_window_m: float = 16.0
         #: Gaussian blur (sigma, metres) of query and map at each level; empty = none
         blur_m: tuple[float, ...] = ()
