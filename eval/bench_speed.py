@@ -105,13 +105,18 @@ def _output_changes(before: dict[str, dict], after: list[dict]) -> list[str]:
     if not pairs:
         return []
 
+    def diff(a, b, key):  # largest |after - before|; inf where a value turned finite or not
+        x, y = np.asarray(a[key], float), np.asarray(b[key], float)
+        if np.any(np.isfinite(x) != np.isfinite(y)):
+            return np.inf  # e.g. a cell refined in one tree only: not "no change"
+        both = np.isfinite(x) & np.isfinite(y)
+        return float(np.abs(x[both] - y[both]).max(initial=0.0))
+
     def largest(key):
-        d = [np.abs(np.subtract(a[key], b[key], where=np.isfinite(a[key]) & np.isfinite(b[key]),
-                                out=np.zeros(np.shape(a[key])))).max() for a, b in pairs]
-        return f"{max(d):.2g}"
+        return f"{max(diff(a, b, key) for a, b in pairs):.2g}"
 
     def changed(key, tol):
-        return sum(abs(a[key] - b[key]) > tol for a, b in pairs if np.isfinite(a[key]) and np.isfinite(b[key]))
+        return sum(diff(a, b, key) > tol for a, b in pairs)
 
     return [f"Largest change: cell score {largest('cells')}, margin {largest('margin')}, p_2m {largest('p_2m')}; "
             f"the aligner's level-0 score moved by more than 1e-3 in {changed('level0', 1e-3)}, its confidence in "

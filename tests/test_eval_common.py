@@ -163,3 +163,18 @@ def test_header_contents():
         assert f"commit {head.stdout.strip()}" in code
     assert f"bevclassic {bevclassic.__version__}" in code and "numpy " in code
     assert re.search(r"run \d{4}-\d\d-\d\d \d\d:\d\d UTC\.$", code)
+
+
+def test_bench_speed_output_changes_count_a_score_that_turned_finite():
+    spec = importlib.util.spec_from_file_location("bench_speed_for_test", REPO / "eval" / "bench_speed.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rec = {"cells": [0.5, -np.inf, 0.2], "margin": 0.1, "p_2m": 0.9, "confidence": 0.4, "level0": 0.6}
+    same = {**rec, "id": "a"}
+    moved = {**rec, "id": "b", "cells": [0.5, 0.3, 0.2005], "level0": 0.61}
+    before = {"a": {**rec, "id": "a"}, "b": {**rec, "id": "b"}}
+    (line,) = bench._output_changes(before, [same, moved])
+    # the cell that became finite is a change, not 0; the level-0 score moved in one sample of two
+    assert "cell score inf" in line and "margin 0," in line and "more than 1e-3 in 1," in line
+    (line,) = bench._output_changes(before, [same, {**moved, "cells": [0.5, -np.inf, 0.2005]}])
+    assert "cell score 0.0005" in line
