@@ -55,8 +55,9 @@ def _worker(dataset: str, ids: list[str], preset: str) -> list[dict]:
         err = float(np.hypot(r.pose.x - truth[0], r.pose.y - truth[1])) if r.ok else float("inf")
         cell, true_cell = r.cell, grid.cell_of(truth)
         near = cell is not None and max(abs(cell[0] - true_cell[0]), abs(cell[1] - true_cell[1])) <= 1
-        al = r.aligned[0].alignment.debug or {} if r.aligned else {}
-        # what p_2m reads: the retrieval's cell scores and margin, the aligner's level-0 score
+        # what p_2m reads: the retrieval's cell scores and margin, the chosen alignment's level-0
+        # score (the chosen one, not the first candidate's: the localizer may pick another)
+        al = (r.alignment.debug or {}) if r.alignment is not None else {}
         out.append({"id": sid, **{k: float(r.timings.get(k, 0.0)) for k in STAGES + ("index",)},
                     "top1": cell == true_cell, "top3": near, "err": err,
                     "cells": np.asarray(r.retrieval.cell_scores, float).ravel().tolist(),
