@@ -1,6 +1,6 @@
-"""Edge cases of the whole-map place search found in review. Each is a known bug of
-retrieval/places.py or retrieval/pyramid.py, marked ``xfail(strict=True)`` until it is fixed:
-the fix makes the test pass, and the strict marker then fails so that it is removed."""
+"""The whole-map place search's options at their edges. The ``xfail(strict=True)`` tests are known
+bugs of retrieval/places.py or retrieval/pyramid.py found in review: the fix makes such a test
+pass, and the strict marker then fails so that it is removed."""
 from __future__ import annotations
 
 import numpy as np
@@ -47,3 +47,27 @@ def test_place_search_with_coarse_subpixel_retrieves():
     res = r.retrieve(render_query(town, pose, EgoFrame((200, 200), 0.5)), r.view(r.prepare_map(town), grid))
     assert np.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0
 
+
+
+@pytest.fixture(scope="module")
+def town_index():
+    town = toy_town(seed=3, size_m=400.0)
+    return town, PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0)).prepare_map(town)
+
+
+@pytest.mark.parametrize("options", [{"place_headings": 0}, {"place_phase_weight": 0.0}, {"place_phase_pool": 100},
+                                     {"place_rescore_pairs": 0}, {"place_rescore_m": 0.0},
+                                     {"place_rescore_span_deg": 0.0}])
+def test_place_search_options_off_or_at_zero_still_find_the_truth(options, town_index):
+    # every heading instead of the phase modes, magnitudes only, a phase pool smaller than the map
+    # (the re-rank's path: the default pool holds this town's 2,500 places), no rescore, a rescore
+    # at the pair's own position or heading only
+    town, map_index = town_index
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, **options))
+    index = r.view(map_index, grid)  # these options do not change the map index
+    assert index.places is not None  # the place search, not the exhaustive one
+    for pose in (Pose2D(203.0, 196.0, 0.7), Pose2D(120.0, 261.0, -2.0)):
+        best = r.retrieve(render_query(town, pose, EgoFrame((200, 200), 0.5)), index).best.pose
+        assert np.hypot(best.x - pose.x, best.y - pose.y) < 0.5
+        assert abs(np.remainder(best.yaw - pose.yaw + np.pi, 2 * np.pi) - np.pi) < np.radians(2.0)
