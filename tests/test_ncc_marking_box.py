@@ -34,15 +34,15 @@ def _whole_template(layers, masks, t, marking, var_masks):
     return _finish(num_a + num_m, qe_a + qe_m, n, var)
 
 
-@pytest.mark.parametrize("seed,reach", [(0, 13.0), (1, 6.5), (2, 40.0)])
-def test_marking_box_scores_the_whole_template(seed, reach):
-    layers, masks, t, marking = _scene(seed, 4, reach=reach)
+@pytest.mark.parametrize("seed,reach,th", [(0, 13.0, 48), (1, 6.5, 48), (2, 40.0, 48), (3, 9.0, 47)])
+def test_marking_box_scores_the_whole_template(seed, reach, th):
+    layers, masks, t, marking = _scene(seed, 4, reach=reach, th=th)
     spec = GroupedMapSpectrum(layers, masks.shape[1:], marking)
     side = spec.box[0].stop - spec.box[0].start
-    assert side == np.any(marking[1] > 0, axis=1).sum() and (side < 30 if reach < 14 else side == 48)
+    assert side == np.any(marking[1] > 0, axis=1).sum() and (side < 30 if reach < 14 else side == th)
     got = spec.ncc(t, masks, spec.variance(masks[0]))
     ref = _whole_template(layers, masks, t, marking, masks[0])
-    assert got.shape == ref.shape == (4, 23, 23)
+    assert got.shape == ref.shape == (4, 71 - th, 71 - th)
     np.testing.assert_allclose(got, ref, atol=2e-6)
     each = spec.ncc_each(t, masks)
     np.testing.assert_allclose(each, np.concatenate([_whole_template(layers, masks[i:i + 1], t[i:i + 1], marking,
