@@ -1,0 +1,73 @@
+"""The whole-map place search's options at their edges. The ``xfail(strict=True)`` tests are known
+bugs of retrieval/places.py or retrieval/pyramid.py found in review: the fix makes such a test
+pass, and the strict marker then fails so that it is removed."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bevclassic.geometry import EgoFrame, Pose2D
+from bevclassic.grid import SearchGrid
+from bevclassic.raster import render_query
+from bevclassic.retrieval.pyramid import PyramidRetriever
+from test_places import _block_best, _lattice_index, _query
+from test_retrieval import toy_town
+
+
+@pytest.mark.xfail(strict=True, reason="PlaceIndex.best skips the phase re-rank when pool >= the number of "
+                                       "places (places.py best: `0 < pool < m`)")
+def test_phase_rerank_applies_when_the_pool_holds_every_place():
+    rng = np.random.default_rng(1)
+    pi = _lattice_index(rng)
+    q = _query(rng, pi, 3)
+    m = len(pi.xy)
+    score = pi.distances(q.mag, 3) + 0.5 * pi.phase_distances(q, np.arange(m))
+    want, _ = _block_best(pi, score, 24.0, 20)
+    assert list(pi.best(q, 20, 24.0, phase_weight=0.5, pool=m - 1)) != list(pi.best(q, 20, 24.0))
+    # a pool of every place (or more: the default 20,000 on a small map) ranks every place by phase too
+    for pool in (m, 20_000):
+        assert list(pi.best(q, 20, 24.0, phase_weight=0.5, pool=pool)) == want
+
+
+@pytest.mark.xfail(strict=True, reason="place_headings > coarse_rotations is accepted by the config and "
+                                       "breaks heading_indices with a broadcast error")
+def test_more_heading_modes_than_coarse_headings_is_a_config_error():
+    with pytest.raises(ValueError, match="place_headings"):
+        PyramidRetriever.Config(coarse_rotations=36, place_headings=40)
+
+
+@pytest.mark.xfail(strict=True, raises=IndexError,
+                   reason="with coarse_subpixel the refine's _peak_at indexes the coarse surface with the "
+                          "rescored pairs' fractional indices (pyramid.py _refine / _rescore_pairs)")
+def test_place_search_with_coarse_subpixel_retrieves():
+    town = toy_town(seed=3, size_m=400.0)
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, coarse_subpixel=True))
+    pose = Pose2D(203.0, 196.0, 0.7)
+    res = r.retrieve(render_query(town, pose, EgoFrame((200, 200), 0.5)), r.view(r.prepare_map(town), grid))
+    assert np.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0
+
+
+
+@pytest.fixture(scope="module")
+def town_index():
+    town = toy_town(seed=3, size_m=400.0)
+    return town, PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0)).prepare_map(town)
+
+
+@pytest.mark.parametrize("options", [{"place_headings": 0}, {"place_phase_weight": 0.0}, {"place_phase_pool": 100},
+                                     {"place_rescore_pairs": 0}, {"place_rescore_m": 0.0},
+                                     {"place_rescore_span_deg": 0.0}])
+def test_place_search_options_off_or_at_zero_still_find_the_truth(options, town_index):
+    # every heading instead of the phase modes, magnitudes only, a phase pool smaller than the map
+    # (the re-rank's path: the default pool holds this town's 2,500 places), no rescore, a rescore
+    # at the pair's own position or heading only
+    town, map_index = town_index
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, **options))
+    index = r.view(map_index, grid)  # these options do not change the map index
+    assert index.places is not None  # the place search, not the exhaustive one
+    for pose in (Pose2D(203.0, 196.0, 0.7), Pose2D(120.0, 261.0, -2.0)):
+        best = r.retrieve(render_query(town, pose, EgoFrame((200, 200), 0.5)), index).best.pose
+        assert np.hypot(best.x - pose.x, best.y - pose.y) < 0.5
+        assert abs(np.remainder(best.yaw - pose.yaw + np.pi, 2 * np.pi) - np.pi) < np.radians(2.0)
