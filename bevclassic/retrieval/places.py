@@ -263,19 +263,23 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     # channels the query did not observe have all-zero templates: leaving them out is exact
     live = live_channels(templates)
     live = live if len(live) else np.array([0])
-    r_n, _, s, _ = templates.shape
-    k_n = len(live)
-    t = templates[:, live].reshape(r_n, k_n * s * s).T  # (K S S, R)
-    m = r_n if headings is None else headings.shape[1]
-    out = np.empty((len(corners), m, span, span), np.float32)
+    t = templates[:, live]
+    r_n, k_n, s, _ = t.shape
     w = s + span - 1
-    for p, (r0, c0) in enumerate(corners):
-        patch = np.ascontiguousarray(coarse[live, r0:r0 + w, c0:c0 + w], np.float32)
-        st = patch.strides
-        # (span, span, K, S, S): the template-sized window at every offset (a view, copied by
-        # reshape; the ndarray constructor costs a tenth of as_strided, which adds up over places)
-        win = np.ndarray((span, span, k_n, s, s), np.float32, patch, 0, (st[1], st[2], st[0], st[1], st[2]))
-        win = win.reshape(span * span, k_n * s * s)
-        tp = t if headings is None else t[:, headings[p]]
-        out[p] = (win @ tp).T.reshape(m, span, span)
-    return out
+    heads = np.broadcast_to(np.arange(r_n), (len(corners), r_n)) if headings is None else np.asarray(headings)
+    out = np.empty((len(corners), heads.shape[1], span * span), np.float32)
+    if not len(corners):
+        return out.reshape(0, heads.shape[1], span, span)
+    # one row per place: its (K, w, w) patch of the canvas
+    patches = np.stack([coarse[live, r0:r0 + w, c0:c0 + w] for r0, c0 in corners]).reshape(len(corners), -1)
+    # per heading, its template at every offset of a patch (zero elsewhere), as the rows of one
+    # matrix: the places testing that heading are then one product (P_h, K w w) x (K w w, span^2).
+    # A product per place instead would copy its patch span^2 times for only m template columns
+    shifted = np.zeros((span, span, k_n, w, w), np.float32)
+    for h in np.unique(heads):
+        p, slot = np.nonzero(heads == h)
+        for a in range(span):
+            for b in range(span):
+                shifted[a, b, :, a:a + s, b:b + s] = t[h]
+        out[p, slot] = patches[p] @ shifted.reshape(span * span, -1).T
+    return out.reshape(len(corners), heads.shape[1], span, span)
