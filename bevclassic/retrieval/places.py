@@ -106,17 +106,15 @@ class PlaceIndex:
         Rotating the scene by ``yaw`` multiplies harmonic ``k`` by ``exp(-i k yaw)``
         (:mod:`~bevclassic.retrieval.descriptors`), so the profile peaks at the heading that
         lines the query's phases up with the place's."""
-        c = self.coef[idx]
-        per_k = c.reshape(len(idx), -1, c.shape[-1]).transpose(2, 0, 1) @ np.conj(q.coef).reshape(-1, c.shape[-1]).T[..., None]
-        k = np.arange(1, self.coef.shape[-1] + 1)
-        return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
+        return _profiles(self.coef[idx], q, yaws)
 
     def phase_distances(self, q: "QueryDescriptor", idx: np.ndarray) -> np.ndarray:
         """(len(idx),) the part of the complex distance ``min_yaw |a_place - e^{-ik yaw} a_query|^2``
         of harmonics ``k >= 1`` that the magnitudes do not see: ``2 (sum |a_p| |a_q| - max_yaw profile)``,
         0 when one heading lines every phase up. The maximum is taken over 36 headings."""
-        prof = self.heading_profiles(q, idx, np.arange(36) * (2 * np.pi / 36))
-        mags = np.abs(self.coef[idx]).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
+        c = self.coef[idx]
+        prof = _profiles(c, q, np.arange(36) * (2 * np.pi / 36))
+        mags = np.abs(c).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
         return 2.0 * np.maximum(mags - prof.max(1), 0.0)
 
     def distances(self, q: np.ndarray, rings: int) -> np.ndarray:
@@ -148,6 +146,13 @@ class PlaceIndex:
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "PlaceIndex":
         return cls(a["places_xy"], a["places_desc"], a["places_mean"], a["places_std"],
                    np.asarray(a["places_channels"]), a.get("places_coef"))
+
+
+def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarray:
+    """:meth:`PlaceIndex.heading_profiles` of the places' harmonics ``c`` (P, C, R, H)."""
+    per_k = c.reshape(len(c), -1, c.shape[-1]).transpose(2, 0, 1) @ np.conj(q.coef).reshape(-1, c.shape[-1]).T[..., None]
+    k = np.arange(1, c.shape[-1] + 1)
+    return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
 
 
 def place_channels(specs) -> np.ndarray:

@@ -532,8 +532,13 @@ class PyramidRetriever:
         vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads)
         best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
         off = np.arange(span) - t
-        np.maximum.at(surface, ((ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1),
-                                (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)), best)
+        rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
+        cols = (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)
+        np.maximum.at(surface, (rows, cols), best)
+        # the surface is -inf away from the places: each cell's maximum is that of the place scores
+        # inside it, without pooling the whole map's surface
+        coarse_cells = np.full(pc.grid.shape, -np.inf)
+        np.maximum.at(coarse_cells, (pc.cell_rows[rows], pc.cell_cols[cols]), best)
         at = best.argmax(1)
         sep = math.radians(cfg.heading_separation_deg)
         pairs = []
@@ -553,7 +558,7 @@ class PyramidRetriever:
                 break
         if cfg.place_rescore_pairs > 0:
             pairs = self._rescore_pairs(qf, index, pc, pairs, weights, active, support)
-        return pairs, surface, C.cell_pool(surface, pc)
+        return pairs, surface, coarse_cells
 
     def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support):
         """The best ``place_rescore_pairs`` of ``pairs`` by coarse score, each scored again by the fine
