@@ -263,6 +263,8 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     """Matched-filter scores of ``templates`` (R, K, S, S) on ``span x span`` offsets of the whitened
     coarse canvas (K, H, W) from each top-left corner ``(r, c)`` in ``corners`` -> (P, R, span, span);
     with ``headings`` (P, m) only those templates per corner -> (P, m, span, span)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
     from ..ncc import live_channels
 
     # channels the query did not observe have all-zero templates: leaving them out is exact
@@ -275,8 +277,10 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     out = np.empty((len(corners), heads.shape[1], span * span), np.float32)
     if not len(corners):
         return out.reshape(0, heads.shape[1], span, span)
-    # one row per place: its (K, w, w) patch of the canvas
-    patches = np.stack([coarse[live, r0:r0 + w, c0:c0 + w] for r0, c0 in corners]).reshape(len(corners), -1)
+    # one row per place: its (K, w, w) patch of the canvas, gathered in one indexing
+    r0, c0 = np.asarray(corners, np.intp).reshape(-1, 2).T
+    windows = sliding_window_view(coarse, (w, w), axis=(1, 2)).transpose(1, 2, 0, 3, 4)  # (H', W', K, w, w)
+    patches = np.asarray(windows[r0[:, None], c0[:, None], live[None, :]], np.float32).reshape(len(corners), -1)
     # per heading, its template at every offset of a patch (zero elsewhere), as the rows of one
     # matrix: the places testing that heading are then one product (P_h, K w w) x (K w w, span^2).
     # A product per place instead would copy its patch span^2 times for only m template columns
