@@ -171,6 +171,31 @@ def test_place_rescore_reach_is_bounded_by_the_fine_search():
 
     with pytest.raises(ValueError, match="place_rescore_m"):
         PyramidRetriever.Config(place_rescore_m=6.0)
+    with pytest.raises(ValueError, match="place_refine_search_m"):
+        PyramidRetriever.Config(place_refine_search_m=6.0)
     PyramidRetriever.Config(place_rescore_m=6.0, fine_wide_pairs=2, fine_wide_search_m=6.0)
     with pytest.raises(ConfigError, match="place_rescore_pairs"):
         from_mapping(PyramidRetriever.Config, {"place_rescore_pairs": -1})
+
+
+def test_rescored_place_pairs_are_refined_within_their_own_reach():
+    # the refine searches a rescored pair over +-place_refine_search_m: with 0 each refined pose is
+    # its pair's pose rounded to the fine lattice (half a 2 m pixel), with 2 it moves up to
+    # 2 m + the rounding + the sub-pixel step; the exhaustive search's pairs keep +-fine_search_m
+    town = toy_town(seed=3, size_m=400.0)
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    pose = Pose2D(203.0, 196.0, 0.7)
+    q = render_query(town, pose, EgoFrame((200, 200), 0.5))
+    for reach in (0.0, 2.0):
+        r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_refine_search_m=reach))
+        res = r.retrieve(q, r.view(r.prepare_map(town), grid))
+        d = res.debug
+        searched = d["searched_pairs"]
+        moves = [max(abs(h[2] - p[0]), abs(h[3] - p[1]))
+                 for h, p in zip(d["fine_hypotheses"][:searched], d["pair_poses"][:searched])]
+        assert len(moves) == searched > 0
+        res_m = r.config.fine_resolution
+        assert max(moves) <= reach + res_m + 1e-6, (reach, moves)
+        if reach == 0.0:
+            assert max(moves) <= res_m / 2 + 1e-6, moves
+        assert math.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0

@@ -309,7 +309,7 @@ class PyramidRetriever:
         #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below)
         place_candidates: int = 800
         place_separation_m: float = 24.0
-        place_search_m: float = 8.0
+        place_search_m: float = 4.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
         #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only)
         place_phase_weight: float = option(0.5, ge=0.0)
@@ -324,9 +324,12 @@ class PyramidRetriever:
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
         #: score ranks them for the refine; 0: off
-        place_rescore_pairs: int = option(300, ge=0)
+        place_rescore_pairs: int = option(150, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
+        #: the rescored pairs already sit at the fine level's best pose: the refine searches them
+        #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
+        place_refine_search_m: float = option(2.0, ge=0.0)
 
         def __post_init__(self):
             if self.place_harmonics < 0:
@@ -337,9 +340,10 @@ class PyramidRetriever:
             for name in ("place_stride_m", "place_separation_m"):
                 if not getattr(self, name) > 0:
                     raise ValueError(f"{name} must be positive")
-            if self.place_rescore_m > (max(self.fine_search_m, self.fine_wide_search_m) if self.fine_wide_pairs > 0
-                                       else self.fine_search_m):
-                raise ValueError("place_rescore_m must not exceed the fine level's search")
+            reach = max(self.fine_search_m, self.fine_wide_search_m) if self.fine_wide_pairs > 0 else self.fine_search_m
+            for name in ("place_rescore_m", "place_refine_search_m"):
+                if getattr(self, name) > reach:
+                    raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.coarse_rotations < 4:
@@ -462,14 +466,17 @@ class PyramidRetriever:
         # 1. coarse exhaustive matched filter (or around the best places of a city)
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
+        reach = cfg.fine_search_m
         if index.places is not None:
             pairs, surface, coarse_cells = self._place_pairs(qc, qf, index, pc, weights, active, support)
+            if cfg.place_rescore_pairs > 0:
+                reach = cfg.place_refine_search_m
         else:
             pairs, surface, coarse_cells = self._exhaustive_pairs(qc, index, pc, weights, active, support)
         pairs.sort(key=lambda p: -p[0])
         pairs = pairs[:cfg.max_pairs]
         return self._refine(query, qf, qz[0] if qz else None, index, pc, pairs, surface, coarse_cells, weights,
-                            active, support, sep)
+                            active, support, sep, search_m=reach)
 
     def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter at every position and heading -> (pairs, surface, cell scores)."""
@@ -586,8 +593,9 @@ class PyramidRetriever:
         return [(h[0], float(i), float(j), h[4]) for h, i, j in zip(hyps, fi, fj)]
 
     def _refine(self, query, qf, qz, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active,
-                support, sep):
-        """Steps 3-4: exact masked NCC around each (peak, heading) pair, then the re-rank."""
+                support, sep, *, search_m: float):
+        """Steps 3-4: exact masked NCC around each (peak, heading) pair over +-``search_m`` (the
+        best ``fine_wide_pairs`` over +-``fine_wide_search_m``), then the re-rank."""
         cfg = self.config
         # 3. fine exact masked NCC around each pair
         pf = index.positions("fine")
@@ -598,7 +606,7 @@ class PyramidRetriever:
         searched = len(pairs)
         if pairs and pairs[0][0] > 0:
             searched = sum(p[0] >= cfg.fine_min_coarse_ratio * pairs[0][0] for p in pairs)
-        reaches = [cfg.fine_wide_search_m if i < cfg.fine_wide_pairs else cfg.fine_search_m for i in range(searched)]
+        reaches = [cfg.fine_wide_search_m if i < cfg.fine_wide_pairs else search_m for i in range(searched)]
         fine = self._search_hypotheses(qf, index.fine, pf, centres[:searched], yaws[:searched], reaches, weights,
                                        active, support, resolution=cfg.fine_resolution, span_deg=cfg.fine_span_deg,
                                        step_deg=cfg.fine_step_deg)
