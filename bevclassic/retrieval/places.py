@@ -106,17 +106,15 @@ class PlaceIndex:
         Rotating the scene by ``yaw`` multiplies harmonic ``k`` by ``exp(-i k yaw)``
         (:mod:`~bevclassic.retrieval.descriptors`), so the profile peaks at the heading that
         lines the query's phases up with the place's."""
-        c = self.coef[idx]
-        per_k = c.reshape(len(idx), -1, c.shape[-1]).transpose(2, 0, 1) @ np.conj(q.coef).reshape(-1, c.shape[-1]).T[..., None]
-        k = np.arange(1, self.coef.shape[-1] + 1)
-        return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
+        return _profiles(self.coef[idx], q, yaws)
 
     def phase_distances(self, q: "QueryDescriptor", idx: np.ndarray) -> np.ndarray:
         """(len(idx),) the part of the complex distance ``min_yaw |a_place - e^{-ik yaw} a_query|^2``
         of harmonics ``k >= 1`` that the magnitudes do not see: ``2 (sum |a_p| |a_q| - max_yaw profile)``,
         0 when one heading lines every phase up. The maximum is taken over 36 headings."""
-        prof = self.heading_profiles(q, idx, np.arange(36) * (2 * np.pi / 36))
-        mags = np.abs(self.coef[idx]).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
+        c = self.coef[idx]
+        prof = _profiles(c, q, np.arange(36) * (2 * np.pi / 36))
+        mags = np.abs(c).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
         return 2.0 * np.maximum(mags - prof.max(1), 0.0)
 
     def distances(self, q: np.ndarray, rings: int) -> np.ndarray:
@@ -148,6 +146,13 @@ class PlaceIndex:
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "PlaceIndex":
         return cls(a["places_xy"], a["places_desc"], a["places_mean"], a["places_std"],
                    np.asarray(a["places_channels"]), a.get("places_coef"))
+
+
+def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarray:
+    """:meth:`PlaceIndex.heading_profiles` of the places' harmonics ``c`` (P, C, R, H)."""
+    per_k = c.reshape(len(c), -1, c.shape[-1]).transpose(2, 0, 1) @ np.conj(q.coef).reshape(-1, c.shape[-1]).T[..., None]
+    k = np.arange(1, c.shape[-1] + 1)
+    return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
 
 
 def place_channels(specs) -> np.ndarray:
@@ -258,24 +263,32 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     """Matched-filter scores of ``templates`` (R, K, S, S) on ``span x span`` offsets of the whitened
     coarse canvas (K, H, W) from each top-left corner ``(r, c)`` in ``corners`` -> (P, R, span, span);
     with ``headings`` (P, m) only those templates per corner -> (P, m, span, span)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
     from ..ncc import live_channels
 
     # channels the query did not observe have all-zero templates: leaving them out is exact
     live = live_channels(templates)
     live = live if len(live) else np.array([0])
-    r_n, _, s, _ = templates.shape
-    k_n = len(live)
-    t = templates[:, live].reshape(r_n, k_n * s * s).T  # (K S S, R)
-    m = r_n if headings is None else headings.shape[1]
-    out = np.empty((len(corners), m, span, span), np.float32)
+    t = templates[:, live]
+    r_n, k_n, s, _ = t.shape
     w = s + span - 1
-    for p, (r0, c0) in enumerate(corners):
-        patch = np.ascontiguousarray(coarse[live, r0:r0 + w, c0:c0 + w], np.float32)
-        st = patch.strides
-        # (span, span, K, S, S): the template-sized window at every offset (a view, copied by
-        # reshape; the ndarray constructor costs a tenth of as_strided, which adds up over places)
-        win = np.ndarray((span, span, k_n, s, s), np.float32, patch, 0, (st[1], st[2], st[0], st[1], st[2]))
-        win = win.reshape(span * span, k_n * s * s)
-        tp = t if headings is None else t[:, headings[p]]
-        out[p] = (win @ tp).T.reshape(m, span, span)
-    return out
+    heads = np.broadcast_to(np.arange(r_n), (len(corners), r_n)) if headings is None else np.asarray(headings)
+    out = np.empty((len(corners), heads.shape[1], span * span), np.float32)
+    if not len(corners):
+        return out.reshape(0, heads.shape[1], span, span)
+    # one row per place: its (K, w, w) patch of the canvas, gathered in one indexing
+    r0, c0 = np.asarray(corners, np.intp).reshape(-1, 2).T
+    windows = sliding_window_view(coarse, (w, w), axis=(1, 2)).transpose(1, 2, 0, 3, 4)  # (H', W', K, w, w)
+    patches = np.asarray(windows[r0[:, None], c0[:, None], live[None, :]], np.float32).reshape(len(corners), -1)
+    # per heading, its template at every offset of a patch (zero elsewhere), as the rows of one
+    # matrix: the places testing that heading are then one product (P_h, K w w) x (K w w, span^2).
+    # A product per place instead would copy its patch span^2 times for only m template columns
+    shifted = np.zeros((span, span, k_n, w, w), np.float32)
+    for h in np.unique(heads):
+        p, slot = np.nonzero(heads == h)
+        for a in range(span):
+            for b in range(span):
+                shifted[a, b, :, a:a + s, b:b + s] = t[h]
+        out[p, slot] = patches[p] @ shifted.reshape(span * span, -1).T
+    return out.reshape(len(corners), heads.shape[1], span, span)
