@@ -1,6 +1,4 @@
-"""The whole-map place search's options at their edges. The ``xfail(strict=True)`` tests are known
-bugs of retrieval/places.py or retrieval/pyramid.py found in review: the fix makes such a test
-pass, and the strict marker then fails so that it is removed."""
+"""The whole-map place search's options at their edges (the first three were bugs found in review)."""
 from __future__ import annotations
 
 import numpy as np
@@ -14,8 +12,6 @@ from test_places import _block_best, _lattice_index, _query
 from test_retrieval import toy_town
 
 
-@pytest.mark.xfail(strict=True, reason="PlaceIndex.best skips the phase re-rank when pool >= the number of "
-                                       "places (places.py best: `0 < pool < m`)")
 def test_phase_rerank_applies_when_the_pool_holds_every_place():
     rng = np.random.default_rng(1)
     pi = _lattice_index(rng)
@@ -29,16 +25,11 @@ def test_phase_rerank_applies_when_the_pool_holds_every_place():
         assert list(pi.best(q, 20, 24.0, phase_weight=0.5, pool=pool)) == want
 
 
-@pytest.mark.xfail(strict=True, reason="place_headings > coarse_rotations is accepted by the config and "
-                                       "breaks heading_indices with a broadcast error")
 def test_more_heading_modes_than_coarse_headings_is_a_config_error():
     with pytest.raises(ValueError, match="place_headings"):
         PyramidRetriever.Config(coarse_rotations=36, place_headings=40)
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError,
-                   reason="with coarse_subpixel the refine's _peak_at indexes the coarse surface with the "
-                          "rescored pairs' fractional indices (pyramid.py _refine / _rescore_pairs)")
 def test_place_search_with_coarse_subpixel_retrieves():
     town = toy_town(seed=3, size_m=400.0)
     grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)

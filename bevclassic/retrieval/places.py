@@ -81,11 +81,11 @@ class PlaceIndex:
         """
         d2 = self.distances(q.mag, q.rings)
         m = len(d2)
-        if phase_weight > 0 and self.coef is not None and 0 < pool < m:
-            part = np.argpartition(d2, pool - 1)[:pool]
+        part = np.arange(m)
+        if phase_weight > 0 and self.coef is not None and pool > 0 and m > 0:
+            if pool < m:
+                part = np.argpartition(d2, pool - 1)[:pool]
             d2 = d2[part] + phase_weight * self.phase_distances(q, part)
-        else:
-            part = np.arange(m)
         blocks = self._blocks(block_m)[part]
         m = len(d2)
         take = min(m, 32 * n)

@@ -258,7 +258,8 @@ class PyramidRetriever:
         max_pairs: int = 20
         #: pairs whose coarse score is below this fraction of the best pair's are not searched:
         #: they are scored at their coarse pose only (which keeps their cells' fine scores,
-        #: and so the margin, on the refined scale); 0: every pair is searched
+        #: and so the margin, on the refined scale); 0: every pair is searched. After the place
+        #: search's rescore the pairs' scores are its 2 m NCC, so the ratio applies to those
         fine_min_coarse_ratio: float = option(0.7, ge=0.0, lt=1.0)
         #: re-rank stage: the best ``final_places`` refined hypotheses that are distinct
         #: places (``final_separation_m`` apart or ``heading_separation_deg`` turned) are
@@ -348,6 +349,9 @@ class PyramidRetriever:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
+            if self.place_headings > self.coarse_rotations:
+                raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
+                                 f"got {self.place_headings}")
             for name in ("coarse_resolution", "fine_resolution", "final_resolution", "radius_m", "fine_step_deg",
                          "final_step_deg"):
                 if not getattr(self, name) > 0:
@@ -466,17 +470,17 @@ class PyramidRetriever:
         # 1. coarse exhaustive matched filter (or around the best places of a city)
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
-        reach = cfg.fine_search_m
+        reach, rescored = cfg.fine_search_m, False
         if index.places is not None:
             pairs, surface, coarse_cells = self._place_pairs(qc, qf, index, pc, weights, active, support)
             if cfg.place_rescore_pairs > 0:
-                reach = cfg.place_refine_search_m
+                reach, rescored = cfg.place_refine_search_m, True
         else:
             pairs, surface, coarse_cells = self._exhaustive_pairs(qc, index, pc, weights, active, support)
         pairs.sort(key=lambda p: -p[0])
         pairs = pairs[:cfg.max_pairs]
         return self._refine(query, qf, qz[0] if qz else None, index, pc, pairs, surface, coarse_cells, weights,
-                            active, support, sep, search_m=reach)
+                            active, support, sep, search_m=reach, rescored=rescored)
 
     def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter at every position and heading -> (pairs, surface, cell scores)."""
@@ -574,7 +578,7 @@ class PyramidRetriever:
 
         At 4 m and with its wide softening the coarse filter ranks look-alikes of a city above
         the truth; the 2 m NCC tells them apart far better, at a fraction of a full refine
-        per pair (``eval/results/city_scale_notes.md``, session 7)."""
+        per pair (``eval/results/city_scale_notes.md``)."""
         cfg = self.config
         pairs = sorted(pairs, key=lambda p: -p[0])[:cfg.place_rescore_pairs]
         if not pairs:
@@ -593,13 +597,15 @@ class PyramidRetriever:
         return [(h[0], float(i), float(j), h[4]) for h, i, j in zip(hyps, fi, fj)]
 
     def _refine(self, query, qf, qz, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active,
-                support, sep, *, search_m: float):
+                support, sep, *, search_m: float, rescored: bool = False):
         """Steps 3-4: exact masked NCC around each (peak, heading) pair over +-``search_m`` (the
-        best ``fine_wide_pairs`` over +-``fine_wide_search_m``), then the re-rank."""
+        best ``fine_wide_pairs`` over +-``fine_wide_search_m``), then the re-rank. ``rescored``
+        pairs already sit at a refined (fractional) position: no coarse sub-pixel step."""
         cfg = self.config
         # 3. fine exact masked NCC around each pair
         pf = index.positions("fine")
-        peaks = np.array([self._peak_at(surface, i, j) for _, i, j, _ in pairs], float).reshape(-1, 2)
+        peaks = np.array([(i, j) if rescored else self._peak_at(surface, i, j) for _, i, j, _ in pairs],
+                         float).reshape(-1, 2)
         centres = pf.indices_of(pc.world(peaks[:, 0], peaks[:, 1]))
         yaws = [p[3] for p in pairs]
         # pairs are sorted by coarse score: the searched ones are a prefix
