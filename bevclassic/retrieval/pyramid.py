@@ -325,7 +325,7 @@ class PyramidRetriever:
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
         #: score ranks them for the refine; 0: off
-        place_rescore_pairs: int = option(150, ge=0)
+        place_rescore_pairs: int = option(300, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
