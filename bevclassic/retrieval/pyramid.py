@@ -310,7 +310,7 @@ class PyramidRetriever:
         #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below)
         place_candidates: int = 800
         place_separation_m: float = 24.0
-        place_search_m: float = 4.0
+        place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
         #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only)
         place_phase_weight: float = option(0.5, ge=0.0)
@@ -330,7 +330,7 @@ class PyramidRetriever:
         place_rescore_span_deg: float = option(5.0, ge=0.0)
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
-        place_refine_search_m: float = option(2.0, ge=0.0)
+        place_refine_search_m: float = option(4.0, ge=0.0)
 
         def __post_init__(self):
             if self.place_harmonics < 0:
