@@ -37,7 +37,10 @@ def test_matched_filter_quarter_equals_turned_templates(padded):
 
 
 @pytest.mark.parametrize("with_known", [False, True])
-def test_masked_ncc_local_equals_fft(with_known):
+@pytest.mark.parametrize("boxes", [False, True])
+def test_masked_ncc_local_equals_fft(with_known, boxes):
+    # boxes: the second group's weights cover a small off-centre box and the first group's miss the
+    # first rows, so each group is summed over its own box only
     rng = np.random.default_rng(1)
     k, s, span = 4, 20, 5
     size = s + span - 1
@@ -48,6 +51,10 @@ def test_masked_ncc_local_equals_fft(with_known):
     which = np.array([0, 2, 2, 1, 0])
     groups = np.array([0, 1, 0, 1])
     w = (rng.random((5, 2, s, s)) > 0.3).astype(np.float32)
+    if boxes:
+        w[:, 0, :5] = 0.0
+        w[:, 1] = 0.0
+        w[:, 1, 3:11, 12:17] = rng.random((5, 8, 5)) > 0.3
     vals = rng.random((5, k, s, s)).astype(np.float32) * w[:, groups]
     fft_shape = (sfft.next_fast_len(size, real=True),) * 2
     kw = {"map_valid_spec": rspectrum(known, fft_shape)[which][:, None]} if with_known else {}
@@ -55,4 +62,5 @@ def test_masked_ncc_local_equals_fft(with_known):
                      fft_shape=fft_shape, out_shape=(span, span), groups=groups, **kw)
     got = masked_ncc_local(patches, which, vals, w, span=span, groups=groups, known=known)
     assert got.shape == ref.shape == (5, k, span, span)
+    assert np.abs(ref[:, 1]).max() > 0.05  # the second group is not flat
     np.testing.assert_allclose(got, ref, atol=1e-4)

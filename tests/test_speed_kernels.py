@@ -116,33 +116,6 @@ def test_local_peaks_find_a_known_peak_and_equal_the_loop():
     assert cell == grid.cell_of((x, y))
 
 
-@pytest.mark.parametrize("with_known", [False, True])
-def test_masked_ncc_local_sums_each_group_over_its_weights_box(with_known):
-    # the marking group's weights cover a small off-centre box and the area group's miss the
-    # first rows: each is summed over its own box only, and must equal the FFT form over all
-    rng = np.random.default_rng(5)
-    k, s, span = 4, 24, 5
-    size = s + span - 1
-    known = (rng.random((2, size, size)) > 0.1).astype(np.float32) if with_known else None
-    patches = rng.random((2, k, size, size)).astype(np.float32)
-    if with_known:
-        patches *= known[:, None]
-    which = np.array([1, 0, 1])
-    groups = np.array([0, 1, 0, 1])
-    w = (rng.random((3, 2, s, s)) > 0.2).astype(np.float32)
-    w[:, 0, :5] = 0.0
-    w[:, 1] = 0.0
-    w[:, 1, 3:11, 12:17] = rng.random((3, 8, 5)) > 0.3
-    vals = rng.random((3, k, s, s)).astype(np.float32) * w[:, groups]
-    fft_shape = (sfft.next_fast_len(size, real=True),) * 2
-    kw = {"map_valid_spec": rspectrum(known, fft_shape)[which][:, None]} if with_known else {}
-    ref = masked_ncc(rspectrum(patches, fft_shape)[which], rspectrum(patches ** 2, fft_shape)[which], vals, w,
-                     fft_shape=fft_shape, out_shape=(span, span), groups=groups, **kw)
-    got = masked_ncc_local(patches, which, vals, w, span=span, groups=groups, known=known)
-    assert np.abs(ref[:, 1]).max() > 0.05  # the small group is not flat
-    np.testing.assert_allclose(got, ref, atol=1e-4)
-
-
 def test_masked_ncc_local_rejects_channels_outside_the_weight_groups():
     # a channel whose group has no weights would silently score 0
     rng = np.random.default_rng(6)
