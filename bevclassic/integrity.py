@@ -37,6 +37,12 @@ fine-stage features; they get the family's table with those features at their
 neutral value (:data:`MISSING`), which the table was not fitted on: treat their
 p_2m as uncalibrated.
 
+The tables are fitted on queries searched in the paper's 500 m windows. A search over a
+whole map of many km2 meets look-alikes the window never holds, some of them outside what
+the evidence sees (the place search's shortlist), so there the table is over-confident:
+:class:`AreaCorrection` (``<family>_area.json``, written by ``eval/fit_p2m_area.py`` on
+whole-map tuning queries) lowers p_2m by the searched area, and changes nothing in a window.
+
 Runners-up become :class:`~bevclassic.dataset.Hypothesis` entries, each scored by
 the same model on its own evidence (the answer is then its rival); the poses are
 mutually exclusive, so a tie caps the answer at 1 / (1 + ties) and the hypotheses
@@ -57,9 +63,13 @@ from .errors import ConfigError
 from .geometry import Pose2D, wrap_angle
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
-           "family_of", "load_model", "fit_model", "best_pose", "CALIBRATION_DIR"]
+           "family_of", "load_model", "fit_model", "best_pose", "CALIBRATION_DIR", "AreaCorrection",
+           "load_area_correction", "search_scale", "WINDOW_KM2"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "calibration"
+
+#: area (km2) of the search the tables are fitted on: the paper's 500 m window
+WINDOW_KM2 = 0.25
 
 #: evidence features, in the order of the model's coefficients
 FEATURES: tuple[str, ...] = (
@@ -582,6 +592,63 @@ def load_model(config) -> P2MModel | None:
     return _load(str(path))
 
 
+def search_scale(window) -> float:
+    """``log10`` of the searched raster's area over twice :data:`WINDOW_KM2`, 0 below it: a
+    window with a margin, or a somewhat larger one, keeps the table as it was fitted."""
+    x0, y0, x1, y1 = window.frame.bounds
+    return math.log10(max((x1 - x0) * (y1 - y0) / 1e6 / (2.0 * WINDOW_KM2), 1.0))
+
+
+@dataclass(frozen=True)
+class AreaCorrection:
+    """``p -> min(p, sigmoid(logit(p) (1 + slope L) + shift L))`` with ``L`` the
+    :func:`search_scale`: identity in a window, and it only ever lowers p_2m."""
+
+    slope: float
+    shift: float
+    meta: dict = field(default_factory=dict)
+
+    def __call__(self, p: float, scale: float) -> float:
+        if scale <= 0.0 or p <= 0.0:
+            return p
+        q = min(max(p, 1e-6), 1.0 - 1e-6)
+        z = math.log(q / (1.0 - q)) * max(1.0 + self.slope * scale, 0.0) + self.shift * scale
+        return min(p, 1.0 / (1.0 + math.exp(-z)))
+
+    def to_dict(self) -> dict:
+        return {"slope": self.slope, "shift": self.shift, "meta": self.meta}
+
+    @classmethod
+    def from_dict(cls, d: Mapping, *, where: str = "table") -> "AreaCorrection":
+        try:
+            slope, shift = float(d["slope"]), float(d["shift"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: area correction needs numbers 'slope' and 'shift' ({e})") from None
+        if not (math.isfinite(slope) and math.isfinite(shift)):
+            raise ConfigError(f"{where}: area correction 'slope' / 'shift' must be finite")
+        return cls(slope, shift, dict(d.get("meta", {})))
+
+
+@functools.lru_cache(maxsize=8)
+def _load_area(path: str) -> AreaCorrection | None:
+    p = Path(path)
+    if not p.is_file():
+        return None  # a family without whole-map tuning rows: no correction
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}:{e.lineno}: malformed JSON ({e.msg})") from None
+    return AreaCorrection.from_dict(data, where=str(p))
+
+
+def load_area_correction(config) -> AreaCorrection | None:
+    """The family's area correction, beside its table (None for ``calibration=none`` or a
+    table given by path, which is used as it is)."""
+    if config.calibration != "auto":
+        return None
+    return _load_area(str(CALIBRATION_DIR / f"{family_of(config)}_area.json"))
+
+
 def slide_cap(features: dict) -> float:
     """Upper bound of p_2m from how far the score stays at its peak along the heading.
 
@@ -642,4 +709,10 @@ def assess(result, window, config):
     pose = best_pose(result)
     p_model = min(model.p(ev.features), slide_cap(ev.features))
     p, hyps = _coherent(pose, p_model, [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
+    area = load_area_correction(config)
+    scale = search_scale(window) if area is not None else 0.0
+    if scale > 0.0:
+        # monotone and only lowering: hypotheses stay at most the answer, their sum shrinks
+        p = area(p, scale)
+        hyps = [replace(h, p_2m=round(area(h.p_2m, scale), 4)) for h in hyps]
     return replace(result, p_2m=p, hypotheses=tuple(hyps))

@@ -283,3 +283,50 @@ def test_latest_frame_is_kept_and_its_disagreement_is_measured(junction):
     same = integrity.evidence(dc_replace(one, latest=one.query), window).features
     assert one.latest is None and abs(same["latest_drop"]) < 0.05
     assert abs(f1["latest_drop"] - same["latest_drop"]) < 0.05
+
+
+# -- whole-map searches: the area correction ------------------------------------------------
+def test_area_correction_keeps_windows_and_only_lowers_p_over_a_city():
+    corr = integrity._load_area(str(integrity.CALIBRATION_DIR / "fast_area.json"))
+    assert corr is not None and corr.meta.get("n", 0) >= 100  # fitted on whole-map tuning queries
+    window = MapRaster(np.zeros((len(CLASSES), 8, 8), bool), CLASSES, MapFrame(WINDOW, 62.5))
+    city = MapRaster(np.zeros((len(CLASSES), 8, 8), bool), CLASSES, MapFrame((0.0, 0.0, 5000.0, 5000.0), 625.0))
+    assert integrity.search_scale(window) == 0.0
+    assert integrity.search_scale(city) == pytest.approx(math.log10(25.0 / 0.5))
+    ps = np.linspace(0.0, 1.0, 101)
+    lowered = [corr(float(p), integrity.search_scale(city)) for p in ps]
+    assert [corr(float(p), 0.0) for p in ps] == list(ps)  # a window keeps the table's p_2m
+    assert all(a <= p + 1e-12 for a, p in zip(lowered, ps))  # never raised
+    assert all(b >= a - 1e-12 for a, b in zip(lowered, lowered[1:]))  # monotone: hypotheses stay below
+    # a city-wide search of a fix the table calls sure is no longer sure (tuning: sure-and-wrong 6 -> 0)
+    assert corr(0.99, integrity.search_scale(city)) < 0.9
+
+
+def test_whole_map_search_lowers_p_2m_and_a_window_does_not(junction):
+    from bevclassic.synth import make_town
+
+    pose, window, grid = junction
+    table = str(integrity.CALIBRATION_DIR / "fast.json")  # a table by path: no area correction
+    q = SensorInput({}, {}, query=render_query(window, pose))
+    auto, plain = (Localizer(resolve("fast", {"calibration": c})[1]) for c in ("auto", table))
+    assert auto.localize(q, window, grid).p_2m == plain.localize(q, window, grid).p_2m
+    town = make_town(41, size_m=600.0).map  # the junction's town, 0.36 km2: still window-sized
+    big = MapRaster(np.pad(town.layers, ((0, 0), (0, 1000), (0, 1000))), town.classes,
+                    MapFrame((town.frame.bounds[0], town.frame.bounds[1] - 500.0, town.frame.bounds[2] + 500.0,
+                              town.frame.bounds[3]), town.frame.resolution))
+    whole = SearchGrid(big.frame.bounds, 20)
+    r_auto, r_plain = auto.localize(q, big, whole), plain.localize(q, big, whole)
+    assert r_auto.pose.distance(pose) < 1.0 and r_plain.pose.distance(pose) < 1.0
+    assert r_plain.p_2m >= 0.9 and r_auto.p_2m < r_plain.p_2m
+    assert all(0.0 <= h.p_2m <= r_auto.p_2m for h in r_auto.hypotheses)
+
+
+def test_malformed_area_correction_is_a_config_error(tmp_path):
+    for text in ('{"slope": "x", "shift": 0}', '{"shift": 0}', '{"slope": NaN, "shift": 0}', '{"slope": 0,'):
+        bad = tmp_path / "a.json"
+        bad.write_text(text)
+        integrity._load_area.cache_clear()
+        with pytest.raises(ConfigError):
+            integrity._load_area(str(bad))
+    integrity._load_area.cache_clear()
+    assert integrity._load_area(str(tmp_path / "missing.json")) is None
