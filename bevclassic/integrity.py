@@ -576,11 +576,14 @@ def _load(path: str) -> P2MModel:
     if not p.is_file():
         raise ConfigError(f"p_2m table not found: {p} (fit it with eval/fit_p2m.py, or set "
                           "calibration=none)")
+    return P2MModel.from_dict(_read_json(p), where=str(p))
+
+
+def _read_json(p: Path) -> dict:
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        return json.loads(p.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise ConfigError(f"{p}:{e.lineno}: malformed JSON ({e.msg})") from None
-    return P2MModel.from_dict(data, where=str(p))
 
 
 def load_model(config) -> P2MModel | None:
@@ -634,11 +637,7 @@ def _load_area(path: str) -> AreaCorrection | None:
     p = Path(path)
     if not p.is_file():
         return None  # a family without whole-map tuning rows: no correction
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{p}:{e.lineno}: malformed JSON ({e.msg})") from None
-    return AreaCorrection.from_dict(data, where=str(p))
+    return AreaCorrection.from_dict(_read_json(p), where=str(p))
 
 
 def load_area_correction(config) -> AreaCorrection | None:
