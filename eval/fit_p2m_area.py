@@ -38,7 +38,7 @@ def _rows(work: Path, towns) -> list[dict]:
     cv2.setNumThreads(1)
     from bevclassic import integrity
     from bevclassic.dataset import Dataset
-    from bevclassic.grid import SearchGrid
+    from bench_city import whole_map_grid
     from bevclassic.localizer import Localizer, load_inputs
     from bevclassic.presets import preset
     from bevclassic.synth import write_dataset
@@ -56,7 +56,7 @@ def _rows(work: Path, towns) -> list[dict]:
         samples = list(ds)[:n]
         full = ds.load_map(samples[0].map)
         x0, y0, x1, y1 = full.frame.bounds
-        whole = SearchGrid((x0, y0, x1, y1), (max(1, round((y1 - y0) / 50)), max(1, round((x1 - x0) / 50))))
+        whole = whole_map_grid(full.frame.bounds)
         view = loc.retriever.view(loc.retriever.prepare_map(full), whole)
         scale = integrity.search_scale(full)
         for s in samples:

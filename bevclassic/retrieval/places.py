@@ -36,6 +36,10 @@ __all__ = ["PlaceIndex", "QueryDescriptor", "build_places", "query_descriptor", 
            "local_matched_filter"]
 
 
+#: headings (an even lattice) over which :meth:`PlaceIndex.phase_distances` lines up the phases
+PHASE_HEADINGS = 36
+
+
 @dataclass(frozen=True, eq=False)
 class PlaceIndex:
     """Ring descriptors of the places of a map (part of the map-level index).
@@ -111,9 +115,9 @@ class PlaceIndex:
     def phase_distances(self, q: "QueryDescriptor", idx: np.ndarray) -> np.ndarray:
         """(len(idx),) the part of the complex distance ``min_yaw |a_place - e^{-ik yaw} a_query|^2``
         of harmonics ``k >= 1`` that the magnitudes do not see: ``2 (sum |a_p| |a_q| - max_yaw profile)``,
-        0 when one heading lines every phase up. The maximum is taken over 36 headings."""
+        0 when one heading lines every phase up. The maximum is taken over :data:`PHASE_HEADINGS` headings."""
         c = self.coef[idx]
-        prof = _profiles(c, q, np.arange(36) * (2 * np.pi / 36))
+        prof = _profiles(c, q, np.arange(PHASE_HEADINGS) * (2 * np.pi / PHASE_HEADINGS))
         mags = np.abs(c).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
         return 2.0 * np.maximum(mags - prof.max(1), 0.0)
 
