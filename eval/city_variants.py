@@ -1,0 +1,128 @@
+"""Whole-map place-search settings against each other on tuning towns, query by query.
+
+Each town (``write_dataset`` noisy, its seed and side) is searched as a whole by every variant
+(retriever options on top of ``fast``), the variants taking turns query by query in one
+process so that the machine's load hits them alike; ``window`` variants search the sample's
+500 m window instead (the time the whole-map search is compared with). Prints, per town and
+pooled: R@1m count, median CPU ms (retrieve + align + integrity, ``time.process_time``), that
+median over the window variant's, and the queries won / lost against the first whole-map variant.
+
+Reproduce ``city_scale_notes.md`` "Session 8, lead" (run 2; tuning seeds < 100 only)::
+
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/city_variants.py --work /tmp/v8 \\
+        --towns 20:5000:40 21:3000:40 22:2000:40 --variants \\
+        'window={"place_search_min_km2": -1}' 'kept={"place_rescore_pairs": 150, "place_search_m": 4, "place_refine_search_m": 2}' \\
+        's7={}' 'r300s4f2={"place_search_m": 4, "place_refine_search_m": 2}'
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _variant(text: str) -> tuple[str, dict]:
+    name, _, opts = text.partition("=")
+    try:
+        return name, json.loads(opts or "{}")
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--variants {text!r}: the options after '=' must be a JSON object ({e.msg})") from None
+
+
+def run_town(path: Path, n: int, variants: dict[str, dict]) -> dict[str, list[dict]]:
+    """Rows (id, cpu s, error m) of every variant on the first ``n`` samples of one dataset."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    from bench_city import whole_map_grid
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer, load_inputs
+    from bevclassic.presets import preset
+
+    ds = Dataset(path)
+    samples = list(ds)[:n]
+    full = ds.load_map(samples[0].map)
+    locs = {}
+    for name, opts in variants.items():
+        cfg = preset("fast")
+        # whole-map variants use the place search at any area; window variants never see one
+        cfg["retriever"]["options"] = {"place_search_min_km2": 0.0, **opts}
+        locs[name] = Localizer(cfg)
+    map_index = next(iter(locs.values())).retriever.prepare_map(full)
+    whole = whole_map_grid(full.frame.bounds)
+    views: dict = {}
+    rows: dict[str, list[dict]] = {k: [] for k in variants}
+    names = list(variants)
+    for qi, s in enumerate(samples):
+        inputs, history = load_inputs(ds, s)
+        for name in names[qi % len(names):] + names[:qi % len(names)]:
+            loc = locs[name]
+            grid, window = (ds.grid(s), None) if name.startswith("window") else (whole, full)
+            window = full.crop(grid.window) if window is None else window
+            key = (name, grid)
+            if key not in views:
+                views[key] = loc.retriever.view(map_index, grid)
+            t = time.process_time()
+            r = loc.localize(inputs, window, grid, index=views[key], history=history)
+            dt = time.process_time() - t
+            err = math.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) if r.ok and r.pose is not None else math.inf
+            rows[name].append({"id": s.id, "s": dt, "err": err, "p_2m": float(r.p_2m)})
+    return rows
+
+
+def summary(rows: dict[str, list[dict]]) -> list[str]:
+    names = list(rows)
+    window = next((k for k in names if k.startswith("window")), None)
+    base = next((k for k in names if not k.startswith("window")), names[0])
+    w = np.median([x["s"] for x in rows[window]]) if window else float("nan")
+    out = []
+    for name in names:
+        r = rows[name]
+        hit = [x["err"] <= 1.0 for x in r]
+        ref = [x["err"] <= 1.0 for x in rows[base]]
+        med = float(np.median([x["s"] for x in r]))
+        out.append(f"  {name:12s} R@1m {sum(hit)}/{len(r)}  median {1000 * med:.0f} ms  x window {med / w:.2f}  "
+                   f"vs {base}: +{sum(h and not b for h, b in zip(hit, ref))} -{sum(b and not h for h, b in zip(hit, ref))}")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, required=True, help="town datasets (reused)")
+    ap.add_argument("--towns", nargs="+", required=True, help="SEED:SIDE_M:QUERIES, tuning seeds < 100")
+    ap.add_argument("--variants", nargs="+", required=True, help="NAME=JSON retriever options; NAME window*: the 500 m window")
+    ap.add_argument("--json", type=Path, help="also write every row here")
+    a = ap.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bevclassic.synth import write_dataset
+
+    variants = dict(_variant(v) for v in a.variants)
+    pooled: dict[str, list[dict]] = {k: [] for k in variants}
+    everything = {}
+    for spec in a.towns:
+        seed, side, n = (int(v) for v in spec.split(":"))
+        if seed >= 100:
+            raise SystemExit(f"--towns {spec}: seed {seed} is a reporting seed; tuning uses seeds < 100")
+        d = a.work / f"s{seed}"
+        if not (d / "samples.jsonl").is_file() or sum(1 for _ in open(d / "samples.jsonl")) < n:
+            write_dataset(d, seed=seed, samples=n, level="noisy", town_size_m=float(side), overwrite=True)
+        rows = run_town(d, n, variants)
+        everything[spec] = rows
+        print(f"town seed {seed}, {side} m, {n} queries")
+        print("\n".join(summary(rows)), flush=True)
+        for k in variants:
+            pooled[k] += rows[k]
+    print("pooled")
+    print("\n".join(summary(pooled)))
+    if a.json:
+        a.json.write_text(json.dumps(everything))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
