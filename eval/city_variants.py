@@ -53,7 +53,17 @@ def run_town(path: Path, n: int, variants: dict[str, dict]) -> dict[str, list[di
         # whole-map variants use the place search at any area; window variants never see one
         cfg["retriever"]["options"] = {"place_search_min_km2": 0.0, **opts}
         locs[name] = Localizer(cfg)
-    map_index = next(iter(locs.values())).retriever.prepare_map(full)
+    # variants whose place descriptors differ need their own map index (the other levels are
+    # the same, but prepare_map builds them together)
+    build_keys = ("place_rings", "place_harmonics", "place_stride_m", "place_marking_rings", "place_noise",
+                  "place_noise_floor")
+    indexes: dict[str, object] = {}
+    index_of = {}
+    for name in sorted(variants, key=lambda k: k.startswith("window")):  # windows use any index
+        key = json.dumps({k: variants[name].get(k) for k in build_keys}, sort_keys=True)
+        if key not in indexes and (not name.startswith("window") or not indexes):
+            indexes[key] = locs[name].retriever.prepare_map(full)
+        index_of[name] = indexes[key] if key in indexes else next(iter(indexes.values()))
     whole = whole_map_grid(full.frame.bounds)
     views: dict = {}
     rows: dict[str, list[dict]] = {k: [] for k in variants}
@@ -66,7 +76,7 @@ def run_town(path: Path, n: int, variants: dict[str, dict]) -> dict[str, list[di
             window = full.crop(grid.window) if window is None else window
             key = (name, grid)
             if key not in views:
-                views[key] = loc.retriever.view(map_index, grid)
+                views[key] = loc.retriever.view(index_of[name], grid)
             t = time.process_time()
             r = loc.localize(inputs, window, grid, index=views[key], history=history)
             dt = time.process_time() - t

@@ -126,7 +126,8 @@ def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
         qd = P.query_descriptor(qc, index.places, r.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
         assert qd.rings == cfg.place_rings  # a full disc of map: every ring observed
-        best = index.places.best(qd, blocks, cfg.place_separation_m)
+        best = index.places.best(qd, blocks, cfg.place_separation_m, phase_weight=cfg.place_phase_weight,
+                                 pool=cfg.place_phase_pool)
         near = np.hypot(*(index.places.xy[best] - [pose.x, pose.y]).T) <= cfg.place_separation_m / 2
         ranks.append(int(np.flatnonzero(near)[0]))
         # the phases give the heading back: at the place nearest the truth one of the two best
@@ -136,8 +137,9 @@ def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
         modes = P.heading_indices(index.places.heading_profiles(qd, at, yaws), 2, 0)[0]
         errs.append(min(abs(math.remainder(yaws[m] - pose.yaw, 2 * np.pi)) for m in modes))
     # of the ~290 blocks of the town (a random ranking puts the truth's ~145th), the truth's
-    # block is the best for most poses and among the best 64 for all
-    assert blocks > 250 and sum(k == 0 for k in ranks) >= 5 and max(ranks) < 64, ranks
+    # block is the best for most poses and among the best 8 for all (the search's shortlist:
+    # magnitudes, then phases; unweighted and without the markings the worst pose ranks 14th)
+    assert blocks > 250 and sum(k == 0 for k in ranks) >= 5 and max(ranks) < 8, ranks
     assert max(errs) < math.radians(10), np.degrees(errs)
 
 
@@ -199,3 +201,114 @@ def test_rescored_place_pairs_are_refined_within_their_own_reach():
         if reach == 0.0:
             assert max(moves) <= res_m / 2 + 1e-6, moves
         assert math.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0
+
+
+def _town_places(town, **opts):
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, **opts))
+    return r, r.prepare_map(town)
+
+
+def test_query_at_a_place_has_that_places_descriptor_marking_channels_too():
+    # a full-disc query rendered exactly at a place, at any heading, has (up to the resampling of a
+    # turned 0.5 m raster into 4 m pixels) the place's rotation-invariant descriptor, for the area
+    # channels and for the marking channels' inner rings; other places are much farther
+    town = toy_town(seed=3, size_m=400.0)
+    r, mi = _town_places(town)
+    cfg, pi = r.config, mi.places
+    names = [r.specs[c].name for c in pi.channels]
+    assert "ped_crossing+stop_line" in names and "divider" in names
+    mark = np.array([n in ("ped_crossing+stop_line", "divider") for n in names])
+    assert (pi.scale[mark][:, cfg.place_marking_rings:] == 0).all() and (pi.scale[mark][:, :2] > 0).all()
+    rng = np.random.default_rng(5)
+    # places with paint near them (the most marking in their inner ring), well inside the town
+    inner = ((pi.xy >= 80) & (pi.xy <= 320)).all(1)
+    paint = np.where(inner, np.abs(pi.desc[:, mark, 0, 0]).sum(1), -np.inf)
+    chosen = []
+    for i in np.argsort(-paint):
+        if all(np.hypot(*(pi.xy[i] - pi.xy[j])) > 60 for j in chosen):
+            chosen.append(i)
+        if len(chosen) == 3:
+            break
+    for at in chosen:
+        x, y = (float(v) for v in pi.xy[at])
+        dists = []
+        for yaw in (0.0, 1.1, -2.4):
+            q = render_query(town, Pose2D(x, y, yaw), EgoFrame((200, 200), 0.5))
+            (qc,) = F.query_pyramid(q, r.specs, edge_sigma_m=cfg.coarse_edge_sigma_m,
+                                    resolutions=[cfg.coarse_resolution])
+            qd = P.query_descriptor(qc, pi, r.specs, radius_m=cfg.radius_m, min_coverage=cfg.place_min_coverage)
+            assert qd.rings == cfg.place_rings
+            d = (qd.mag - pi.desc[at]) ** 2
+            dists.append(float(d.sum()))
+            # the marking dimensions alone: close to the place's, far from random places'
+            others = rng.choice(len(pi.xy), 200, replace=False)
+            d_mark = float(d[mark].sum())
+            d_other = np.sort(((pi.desc[others][:, mark] - qd.mag[mark]) ** 2).sum((1, 2, 3)))
+            assert d_mark < d_other[10], (d_mark, d_other[:12])
+        full = pi.distances(qd.mag, qd.rings)
+        assert max(dists) < np.quantile(full, 0.01), (dists, np.quantile(full, 0.01))
+
+
+def test_place_index_arrays_round_trip_and_the_weights_scale_the_descriptor():
+    town = toy_town(seed=3, size_m=300.0)
+    r, mi = _town_places(town)
+    back = P.PlaceIndex.from_arrays(mi.places.arrays())
+    for name, a in mi.places.arrays().items():
+        np.testing.assert_array_equal(back.arrays()[name], a)
+    np.testing.assert_array_equal(back.dim_scale(r.specs), mi.places.scale)
+    # without the scale (an index of the old format) each channel's weight is the factor
+    old = P.PlaceIndex(back.xy, back.desc, back.mean, back.std, back.channels, back.coef)
+    w = np.sqrt([r.specs[c].weight for c in back.channels])
+    np.testing.assert_allclose(old.dim_scale(r.specs), np.broadcast_to(w[:, None, None], back.mean.shape), rtol=1e-6)
+    # the noise weights multiply the unweighted descriptor's squared distances, dimension by dimension
+    _, plain = _town_places(town, place_noise={})
+    wts = P.noise_weights(r.specs, r.config.place_noise, r.config.place_noise_floor, 5, 2, True)
+    np.testing.assert_allclose(mi.places.desc, plain.places.desc * np.sqrt(wts).astype(np.float32), rtol=1e-5,
+                               atol=1e-5)
+    assert wts[0, 0, 2] < 0.3 < 1 < wts[0, 1, 0]  # the inner ring's harmonic 2 is noisier than the map
+    # with neither markings nor weights the descriptor is the one before either (area channels only)
+    _, bare = _town_places(town, place_noise={}, place_marking_rings=0)
+    area = [i for i, c in enumerate(plain.places.channels) if c in bare.places.channels]
+    np.testing.assert_array_equal(bare.places.desc, plain.places.desc[:, area])
+    assert len(bare.places.channels) == len(plain.places.channels) - 2
+
+
+def test_bad_place_descriptor_options_raise():
+    import pytest
+
+    from bevclassic.config import from_mapping
+    from bevclassic.errors import ConfigError
+
+    with pytest.raises(ValueError, match="place_marking_rings"):
+        PyramidRetriever.Config(place_marking_rings=6)
+    with pytest.raises(ConfigError, match="place_marking_rings"):
+        from_mapping(PyramidRetriever.Config, {"place_marking_rings": -1})
+    with pytest.raises(ConfigError, match="place_noise_floor"):
+        from_mapping(PyramidRetriever.Config, {"place_noise_floor": 0.0})
+    # the fitted noise is for 5 rings x harmonics 0-2: other shapes must say so, {} turns it off
+    with pytest.raises(ValueError, match="needs 4 rings"):
+        PyramidRetriever.Config(place_rings=4)
+    PyramidRetriever.Config(place_rings=4, place_noise={})
+    for bad in ({"walkway": [[0.1, 0.2]] * 5}, {"walkway": [[0.1, -0.2, 0.3]] * 5}, {"walkway": "x"}):
+        with pytest.raises(ValueError, match="place noise of 'walkway'"):
+            PyramidRetriever.Config(place_noise=bad)
+    town = toy_town(seed=3, size_m=200.0)
+    r = PyramidRetriever()
+    canvas = F.map_canvas(town, town.frame.bounds, r.specs, resolution=4.0, pad=13, edge_sigma_m=3.0)
+    kw = dict(radius_m=50.0, rings=5, harmonics=2, stride_m=8.0, map_bounds=town.frame.bounds)
+    with pytest.raises(ValueError, match="marking_rings"):
+        P.build_places(canvas, r.specs, marking_rings=6, **kw)
+    with pytest.raises(ValueError, match="broadcast"):
+        P.build_places(canvas, r.specs, weights=np.ones((3, 5, 3)), **kw)
+    with pytest.raises(ValueError, match=">= 0"):
+        P.build_places(canvas, r.specs, weights=-np.ones(3), **kw)
+
+
+def test_place_descriptor_options_are_part_of_the_map_index_key(tmp_path):
+    from bevclassic import mapindex as MI
+
+    png = tmp_path / "m.png"
+    png.write_bytes(b"map")
+    keys = {MI.index_key(png, ["a"], PyramidRetriever(PyramidRetriever.Config(**o)))
+            for o in ({}, {"place_marking_rings": 0}, {"place_noise": {}}, {"place_noise_floor": 0.3})}
+    assert len(keys) == 4

@@ -33,7 +33,7 @@ from ..raster import MARKING_CLASSES
 from . import _features as F
 
 __all__ = ["PlaceIndex", "QueryDescriptor", "build_places", "query_descriptor", "heading_indices",
-           "local_matched_filter"]
+           "local_matched_filter", "PLACE_NOISE", "noise_weights"]
 
 
 #: headings (an even lattice) over which :meth:`PlaceIndex.phase_distances` lines up the phases
@@ -53,6 +53,9 @@ class PlaceIndex:
     channels : (C,) int, the retriever channels described
     coef : (N, C, R, H) complex64 or None, the harmonics 1..H themselves (their phases give
         the heading), divided by the ``std`` of their magnitudes and scaled like ``desc``
+    scale : (C, R, H+1) float32 or None, the factor each z-scored dimension was multiplied by
+        (the square root of its weight; 0: a dimension not described, e.g. a marking channel's
+        outer rings); None: the square root of each channel's weight
     """
 
     xy: np.ndarray
@@ -61,6 +64,7 @@ class PlaceIndex:
     std: np.ndarray
     channels: np.ndarray
     coef: np.ndarray | None = None
+    scale: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
     def inside(self, window) -> "PlaceIndex":
@@ -69,7 +73,7 @@ class PlaceIndex:
         if m.all():
             return self
         return PlaceIndex(self.xy[m], self.desc[m], self.mean, self.std, self.channels,
-                          None if self.coef is None else self.coef[m])
+                          None if self.coef is None else self.coef[m], self.scale)
 
     def best(self, q: "QueryDescriptor", n: int, block_m: float, *, phase_weight: float = 0.0,
              pool: int = 0) -> np.ndarray:
@@ -144,12 +148,24 @@ class PlaceIndex:
     def arrays(self) -> dict[str, np.ndarray]:
         out = {"places_xy": self.xy, "places_desc": self.desc, "places_mean": self.mean,
                "places_std": self.std, "places_channels": self.channels}
-        return out if self.coef is None else {**out, "places_coef": self.coef}
+        if self.coef is not None:
+            out["places_coef"] = self.coef
+        return out if self.scale is None else {**out, "places_scale": self.scale}
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "PlaceIndex":
+        scale = a.get("places_scale")
         return cls(a["places_xy"], a["places_desc"], a["places_mean"], a["places_std"],
-                   np.asarray(a["places_channels"]), a.get("places_coef"))
+                   np.asarray(a["places_channels"]), a.get("places_coef"),
+                   None if scale is None else np.asarray(scale, np.float32))
+
+    def dim_scale(self, specs) -> np.ndarray:
+        """(C, R, H+1) the factor of each z-scored dimension (:attr:`scale`, or the square root of
+        each described channel's weight in ``specs``)."""
+        if self.scale is not None:
+            return self.scale
+        w = np.sqrt(np.array([specs[c].weight for c in self.channels], np.float32))[:, None, None]
+        return np.broadcast_to(w, self.mean.shape).astype(np.float32)
 
 
 def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarray:
@@ -159,22 +175,99 @@ def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarr
     return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
 
 
-def place_channels(specs) -> np.ndarray:
-    return np.array([i for i, s in enumerate(specs) if not all(c in MARKING_CLASSES for c in s.classes)])
+#: the noise of each place descriptor dimension, per channel: per ring (None: not fitted) the mean
+#: squared difference of harmonics 0..2's z-scored magnitudes between a query and the place
+#: nearest its truth, in units of the map's own spread (1), for 5 rings of a 50 m disc on the
+#: 8 m lattice; marking channels over their inner 2 rings. Fitted by ``eval/place_ceiling.py
+#: --noise`` on the noisy synthetic tuning towns (seeds 8, 9, 20, 21; 160 queries). The inner
+#: ring's harmonics 1-2 are noisier than the map's spread (the 10 m ring turns over within the
+#: 4-6 m between the truth and its nearest place): with the distance weighted by the inverse
+#: noise they no longer outvote the outer rings.
+PLACE_NOISE: dict[str, tuple] = {
+    "drivable_area": ((0.22, 1.37, 3.86), (0.08, 0.19, 0.34), (0.11, 0.12, 0.26), (0.11, 0.17, 0.23),
+                      (0.22, 0.30, 0.52)),
+    "edge:drivable_area": ((0.08, 0.75, 2.34), (0.07, 0.30, 0.39), (0.11, 0.15, 0.27), (0.10, 0.20, 0.26),
+                           (0.18, 0.29, 0.59)),
+    "walkway": ((0.97, 0.60, 1.37), (0.43, 0.41, 1.60), (0.33, 0.15, 0.73), (0.37, 0.25, 0.60),
+                (0.61, 0.36, 1.18)),
+    "ped_crossing+stop_line": ((0.90, 0.77, 0.97), (1.00, 0.98, 1.36), None, None, None),
+    "divider": ((0.75, 1.70, 3.52), (0.41, 0.43, 0.79), None, None, None),
+    "carpark_area": ((0.03, 0.28, 1.29), (0.03, 0.05, 0.11), (0.06, 0.08, 0.11), (0.07, 0.08, 0.10),
+                     (0.03, 0.03, 0.03)),
+}
+
+
+def default_place_noise() -> dict[str, list]:
+    """A copy of :data:`PLACE_NOISE` as plain lists (a config option's default)."""
+    return {k: [None if r is None else list(r) for r in v] for k, v in PLACE_NOISE.items()}
+
+
+def check_noise(noise, rings: int, harmonics: int) -> None:
+    """Raise ValueError unless every entry of ``noise`` (channel -> per ring None or
+    ``harmonics + 1`` numbers >= 0) has ``rings`` rings."""
+    if not isinstance(noise, dict):
+        raise ValueError(f"place noise must be a mapping of channel -> rings, got {noise!r}")
+    for name, per_ring in noise.items():
+        if not isinstance(per_ring, (list, tuple)) or len(per_ring) != rings:
+            raise ValueError(f"place noise of {name!r} needs {rings} rings (None or {harmonics + 1} numbers each), "
+                             f"got {per_ring!r}; {{}} turns the noise weighting off")
+        for r in per_ring:
+            if r is None:
+                continue
+            v = np.asarray(r, float) if isinstance(r, (list, tuple)) else None
+            if v is None or v.shape != (harmonics + 1,) or not (np.isfinite(v).all() and (v >= 0).all()):
+                raise ValueError(f"place noise of {name!r}: each ring needs {harmonics + 1} numbers >= 0 or None, "
+                                 f"got {r!r}")
+
+
+def noise_weights(specs, noise, floor: float, rings: int, harmonics: int, markings: bool) -> np.ndarray:
+    """(described channels, rings, harmonics + 1) weights ``(1 + floor) / (noise + floor)`` of each
+    dimension's squared distance (1: a channel or ring without a fitted noise)."""
+    check_noise(noise, rings, harmonics)
+    if not floor > 0:
+        raise ValueError(f"noise floor must be positive, got {floor}")
+    chans = place_channels(specs, markings)
+    w = np.ones((len(chans), rings, harmonics + 1))
+    for a, c in enumerate(chans):
+        for r, v in enumerate(noise.get(specs[c].name, [None] * rings)):
+            if v is not None:
+                w[a, r] = (1.0 + floor) / (np.asarray(v, float) + floor)
+    return w
+
+
+def place_channels(specs, markings: bool = False) -> np.ndarray:
+    """Indices of the channels described: the area channels, and with ``markings`` the marking-only ones."""
+    return np.array([i for i, s in enumerate(specs)
+                     if markings or not all(c in MARKING_CLASSES for c in s.classes)])
 
 
 def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, harmonics: int, stride_m: float,
-                 map_bounds) -> PlaceIndex:
+                 map_bounds, marking_rings: int = 0, weights=None) -> PlaceIndex:
     """Ring descriptors of ``canvas`` (raw channels with their validity) at every ``stride_m``
     place of the map: per channel and ring, the magnitudes of the circular harmonics
     ``0..harmonics`` (:func:`~bevclassic.retrieval.descriptors.ring_kernels`; ``|a_0|`` is the
-    ring mean), each ring normalised by its known share of the map."""
+    ring mean), each ring normalised by its known share of the map.
+
+    ``marking_rings > 0`` describes the marking-only channels too, over their first
+    ``marking_rings`` rings only (perception sees paint only near the car). ``weights``
+    (broadcastable to (described channels, rings, harmonics + 1)) multiply each dimension's
+    squared distance, on top of its channel's weight."""
     import scipy.fft as sfft
 
     from .descriptors import ring_kernels
 
+    if not 0 <= marking_rings <= rings:
+        raise ValueError(f"marking_rings must be in [0, rings={rings}], got {marking_rings}")
     res = canvas.frame.resolution
-    chans = place_channels(specs)
+    chans = place_channels(specs, marking_rings > 0)
+    dims = (len(chans), rings, harmonics + 1)
+    try:
+        dw = np.ones(dims) if weights is None else np.broadcast_to(np.asarray(weights, float), dims)
+    except ValueError:
+        raise ValueError(f"weights must broadcast to {dims}, got shape {np.shape(weights)}") from None
+    if not (np.isfinite(dw).all() and (dw >= 0).all()):
+        raise ValueError("weights must be finite and >= 0")
+    marking = np.array([all(c in MARKING_CLASSES for c in specs[i].classes) for i in chans], bool)
     size = F.template_size(res, radius_m)
     kern = ring_kernels(size, res, radius_m, rings, harmonics)  # (R, H+1, S, S), unit mass per ring
     step = max(1, int(round(stride_m / res)))
@@ -195,10 +288,10 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
     vspec = sfft.fft2(valid, s=shape, workers=1)
     known = np.stack([np.real(sfft.ifft2(vspec * kspec[r, 0], workers=1))[sel] for r in range(rings)])
     known = np.maximum(known, 1e-3)  # (R, ni, nj)
-    coef = np.empty((len(ii), len(jj), len(chans), rings, harmonics + 1), np.complex64)
+    coef = np.zeros((len(ii), len(jj), len(chans), rings, harmonics + 1), np.complex64)
     for a, ci in enumerate(chans):
         cspec = sfft.fft2(canvas.channels[ci] * valid, s=shape, workers=1)
-        for r in range(rings):
+        for r in range(marking_rings if marking[a] else rings):
             for k in range(harmonics + 1):
                 coef[:, :, a, r, k] = sfft.ifft2(cspec * kspec[r, k], workers=1)[sel] / known[r]
     coef = coef.reshape(len(ii) * len(jj), len(chans), rings, harmonics + 1)
@@ -206,11 +299,14 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
     xy = np.stack(np.meshgrid(bx0 + jj * res, by1 - ii * res, indexing="xy"), -1).reshape(-1, 2)
     mean = desc.mean(0)
     std = np.maximum(desc.std(0), 1e-3)
-    w = np.sqrt(np.array([specs[c].weight for c in chans], np.float32))[:, None, None]
-    z = ((desc - mean) / std * w).astype(np.float32)
-    c = (coef[..., 1:] / std[..., 1:] * w).astype(np.complex64)
+    # (float32 square roots as before the per-dimension scale: with unit weights
+    # the descriptors are those of the index without it, bit for bit)
+    scale = np.sqrt(np.array([specs[c].weight for c in chans], np.float32))[:, None, None] * np.sqrt(dw).astype(np.float32)
+    scale = scale * ~(marking[:, None, None] & (np.arange(rings) >= marking_rings)[None, :, None])
+    z = ((desc - mean) / std * scale).astype(np.float32)
+    c = (coef[..., 1:] / std[..., 1:] * scale[..., 1:]).astype(np.complex64)
     return PlaceIndex(xy.astype(np.float32), z, mean.astype(np.float32), std.astype(np.float32),
-                      chans.astype(np.int64), c)
+                      chans.astype(np.int64), c, scale)
 
 
 @dataclass(frozen=True)
@@ -240,9 +336,9 @@ def query_descriptor(q: F.QueryPyramid, places: PlaceIndex, specs, *, radius_m: 
     ok = cover >= min_coverage
     n_ok = int(np.argmin(ok)) if not ok.all() else rings
     a = coef[places.channels]
-    w = np.sqrt(np.array([specs[c].weight for c in places.channels], np.float32))[:, None, None]
+    w = places.dim_scale(specs)
     mag = ((np.abs(a) - places.mean) / places.std * w).astype(np.float32)
-    c = (a[..., 1:] / places.std[..., 1:] * w).astype(np.complex64)
+    c = (a[..., 1:] / places.std[..., 1:] * w[..., 1:]).astype(np.complex64)
     c[:, n_ok:] = 0
     return QueryDescriptor(mag, c, n_ok)
 

@@ -321,6 +321,14 @@ class PyramidRetriever:
         place_heading_spread: int = option(1, ge=0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
+        #: marking-only channels are described too, over their first ``place_marking_rings``
+        #: rings (perception sees paint only near the car; 0: not described)
+        place_marking_rings: int = option(2, ge=0)
+        #: each descriptor dimension's squared distance is weighted by ``(1 + floor) / (noise + floor)``
+        #: (``place_noise``: channel -> per ring None or the noise of harmonics 0..place_harmonics,
+        #: :data:`~bevclassic.retrieval.places.PLACE_NOISE`; {}: unweighted)
+        place_noise: dict[str, list] = field(default_factory=P.default_place_noise)
+        place_noise_floor: float = option(0.1, gt=0.0)
         #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
@@ -335,6 +343,9 @@ class PyramidRetriever:
         def __post_init__(self):
             if self.place_harmonics < 0:
                 raise ValueError("place_harmonics must be >= 0")
+            if self.place_marking_rings > self.place_rings:
+                raise ValueError(f"place_marking_rings must not exceed place_rings ({self.place_rings})")
+            P.check_noise(self.place_noise, self.place_rings, self.place_harmonics)
             for name in ("place_rings", "place_candidates"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")
@@ -398,8 +409,11 @@ class PyramidRetriever:
         disc = F.disc_mask(sc, cfg.coarse_resolution, cfg.radius_m)
         white = local_normalize(coarse.channels, disc, floor=cfg.whiten_floor) * (coarse.valid >= 0.5)
         levels = {"coarse": LocalCanvas(white.astype(np.float32), coarse.valid, coarse.frame, coarse.pad, 0)}
+        weights = P.noise_weights(self.specs, cfg.place_noise, cfg.place_noise_floor, cfg.place_rings,
+                                  cfg.place_harmonics, cfg.place_marking_rings > 0)
         places = P.build_places(coarse, self.specs, radius_m=cfg.radius_m, rings=cfg.place_rings,
-                                harmonics=cfg.place_harmonics, stride_m=cfg.place_stride_m, map_bounds=bounds)
+                                harmonics=cfg.place_harmonics, stride_m=cfg.place_stride_m, map_bounds=bounds,
+                                marking_rings=cfg.place_marking_rings, weights=weights)
         for name, res, reach, sigma in (("fine", cfg.fine_resolution, self._fine_reach_m(), cfg.edge_sigma_m),
                                         ("final", cfg.final_resolution, cfg.final_search_m,
                                          cfg.final_edge_sigma_m)):

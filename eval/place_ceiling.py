@@ -1,0 +1,201 @@
+"""Where the truth's place ranks in the descriptor shortlist of a whole-map search (its ceiling).
+
+For each tuning town (``write_dataset`` noisy, its seed and side) and each descriptor variant,
+the places of the whole map are built (:func:`bevclassic.retrieval.places.build_places` on the
+coarse canvas, as ``PyramidRetriever.prepare_map`` builds it) and every query's shortlist is
+ranked (:meth:`PlaceIndex.best`, one place per ``place_separation_m`` block). Prints per town
+and pooled: the median rank of the first shortlisted place within ``--near-m`` of the truth,
+the share of queries with it in the best 20 / 100 / 400 / ``candidates`` (the ceiling: what the
+coarse filter can at best be given) / 2000, the CPU ms of ``best`` per query (``candidates``
+places; variants alternate query by query) and the places' memory.
+
+A variant is ``NAME=JSON`` with any of: ``rings``, ``harmonics``, ``marking_rings``, ``noise``
+({}: unweighted), ``noise_floor``, ``weights`` (build; nested lists broadcast to channels x rings
+x harmonics, instead of the noise weights), ``phase_weight``, ``pool``, ``candidates``,
+``min_coverage`` (query); unset ones are ``PyramidRetriever.Config``'s place options
+(``place_marking_rings``, ``place_noise``, ...). ``old={"marking_rings": 0, "noise": {}}`` is the
+descriptor before session 9.
+``--noise`` also prints, per descriptor dimension, the mean squared difference between a query's
+z-scored magnitudes and those of the place nearest its truth (the places' own spread is 1).
+
+Session 9 (city_scale_notes.md, "Session 9, recall4"), tuning seeds only::
+
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/place_ceiling.py --work /tmp/recall4 \\
+        --towns 8:5000:40 9:5000:40 20:5000:40 21:3000:40 --noise \\
+        --variants 'old={"marking_rings": 0, "noise": {}}' 'mark2={"noise": {}}' 'new={}'
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+BUILD = ("rings", "harmonics", "marking_rings", "noise", "noise_floor", "weights")
+QUERY = ("phase_weight", "pool", "candidates", "min_coverage")
+
+
+def _variant(text: str) -> tuple[str, dict]:
+    name, _, opts = text.partition("=")
+    try:
+        v = json.loads(opts or "{}")
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--variants {text!r}: the options after '=' must be a JSON object ({e.msg})") from None
+    bad = set(v) - set(BUILD) - set(QUERY)
+    if bad:
+        raise SystemExit(f"--variants {name}: unknown keys {sorted(bad)} (known: {BUILD + QUERY})")
+    return name, v
+
+
+def _settings(cfg, v: dict, specs) -> tuple[dict, dict]:
+    """build_places and query options of variant ``v`` on top of ``cfg``'s place options."""
+    from bevclassic.retrieval import places as P
+
+    b = {"rings": cfg.place_rings, "harmonics": cfg.place_harmonics, "marking_rings": cfg.place_marking_rings,
+         "noise": cfg.place_noise, "noise_floor": cfg.place_noise_floor}
+    b.update({k: v[k] for k in BUILD if k in v})
+    if "weights" not in v:
+        b["weights"] = P.noise_weights(specs, b["noise"], b["noise_floor"], b["rings"], b["harmonics"],
+                                       b["marking_rings"] > 0).tolist()
+    del b["noise"], b["noise_floor"]
+    query = {"phase_weight": cfg.place_phase_weight, "pool": cfg.place_phase_pool,
+             "candidates": cfg.place_candidates, "min_coverage": cfg.place_min_coverage}
+    query.update({k: v[k] for k in QUERY if k in v})
+    return b, query
+
+
+def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_n: int) -> dict:
+    """Per variant: rows (id, rank, best() s) and the places' bytes; per variant the noise sums."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer, load_inputs
+    from bevclassic.presets import preset
+    from bevclassic.retrieval import _features as F
+    from bevclassic.retrieval import places as P
+
+    ds = Dataset(path)
+    samples = list(ds)[:n]
+    full = ds.load_map(samples[0].map)
+    cfg_all = preset("fast")
+    cfg_all["retriever"]["options"] = {"place_search_min_km2": 0.0}
+    loc = Localizer(cfg_all)
+    r = loc.retriever
+    cfg = r.config
+    sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+    bounds = full.frame.bounds
+    # the coarse canvas of PyramidRetriever.prepare_map (its places are built on it)
+    coarse = F.map_canvas(full, bounds, r.specs, resolution=cfg.coarse_resolution, pad=sc // 2 + 1,
+                          edge_sigma_m=cfg.coarse_edge_sigma_m)
+    built, out = {}, {}
+    for name, v in variants.items():
+        b, _ = _settings(cfg, v, r.specs)
+        key = json.dumps(b, sort_keys=True)
+        if key not in built:
+            t = time.process_time()
+            pi = P.build_places(coarse, r.specs, radius_m=cfg.radius_m, stride_m=cfg.place_stride_m,
+                                map_bounds=bounds, **b)
+            built[key] = (pi, time.process_time() - t)
+        pi, bt = built[key]
+        nbytes = sum(a.nbytes for a in pi.arrays().values())
+        out[name] = {"rows": [], "bytes": nbytes, "build_s": bt, "noise": None, "count": None}
+    names = list(variants)
+    for qi, s in enumerate(samples):
+        inputs, _ = load_inputs(ds, s)
+        query = loc.segmenter.segment(inputs)
+        (qc,) = F.query_pyramid(query, r.specs, edge_sigma_m=cfg.coarse_edge_sigma_m,
+                                resolutions=[cfg.coarse_resolution / cfg.supersample])
+        for name in names[qi % len(names):] + names[:qi % len(names)]:
+            b, q = _settings(cfg, variants[name], r.specs)
+            pi = built[json.dumps(b, sort_keys=True)][0]
+            qd = P.query_descriptor(qc, pi, r.specs, radius_m=cfg.radius_m, min_coverage=q["min_coverage"])
+            if qd.rings == 0:
+                out[name]["rows"].append({"id": s.id, "rank": math.inf, "s": 0.0})
+                continue
+            t = time.process_time()
+            pi.best(qd, q["candidates"], cfg.place_separation_m, phase_weight=q["phase_weight"], pool=q["pool"])
+            dt = time.process_time() - t
+            ranked = pi.best(qd, max(rank_n, q["candidates"]), cfg.place_separation_m,
+                             phase_weight=q["phase_weight"], pool=q["pool"])
+            near = np.flatnonzero(np.hypot(*(pi.xy[ranked] - [s.pose.x, s.pose.y]).T) <= near_m)
+            out[name]["rows"].append({"id": s.id, "rank": int(near[0]) if len(near) else math.inf, "s": dt})
+            # noise: the query's z-scored magnitudes against the place nearest the truth's, per
+            # dimension, in units of the places' spread (1 after z-scoring)
+            at = int(np.argmin(np.hypot(*(pi.xy - [s.pose.x, s.pose.y]).T)))
+            sc2 = pi.dim_scale(r.specs) ** 2
+            d = np.where(sc2 > 0, (qd.mag - pi.desc[at]) ** 2 / np.maximum(sc2, 1e-12), 0.0)
+            d[:, qd.rings:] = 0
+            cnt = np.zeros_like(d)
+            cnt[:, :qd.rings] = 1
+            o = out[name]
+            o["noise"] = d if o["noise"] is None else o["noise"] + d
+            o["count"] = cnt if o["count"] is None else o["count"] + cnt
+    return out
+
+
+def summary(rows: dict[str, dict], candidates: dict[str, int]) -> list[str]:
+    lines = ["  variant       median  <20  <100  <400  <cand(ceiling)  <2000   best ms   places MB"]
+    for name, o in rows.items():
+        rk = np.array([x["rank"] for x in o["rows"]], float)
+        pct = lambda k: 100.0 * np.mean(rk < k)  # noqa: E731
+        c = candidates[name]
+        ms = 1000 * float(np.median([x["s"] for x in o["rows"]]))
+        lines.append(f"  {name:12s} {np.median(rk):6.1f} {pct(20):4.0f} {pct(100):5.0f} {pct(400):5.0f} "
+                     f"{pct(c):8.0f} ({c}) {pct(2000):6.0f} {ms:9.1f} {o['bytes'] / 1e6:10.0f}")
+    return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, required=True, help="town datasets (reused; made when missing)")
+    ap.add_argument("--towns", nargs="+", required=True, help="SEED:SIDE_M:QUERIES, tuning seeds < 100")
+    ap.add_argument("--variants", nargs="+", required=True, help="NAME=JSON descriptor options")
+    ap.add_argument("--near-m", type=float, default=12.0, help="a shortlisted place this near the truth finds it")
+    ap.add_argument("--rank-n", type=int, default=4000, help="blocks ranked (ranks beyond are inf)")
+    ap.add_argument("--noise", action="store_true", help="print the per-dimension noise of the first variant")
+    ap.add_argument("--json", type=Path, help="also write every row here")
+    a = ap.parse_args(argv)
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+    from bevclassic.synth import write_dataset
+
+    variants = dict(_variant(v) for v in a.variants)
+    cfg = PyramidRetriever.Config()
+    cands = {k: v.get("candidates", cfg.place_candidates) for k, v in variants.items()}
+    pooled = {k: {"rows": [], "bytes": 0} for k in variants}
+    everything = {}
+    for spec in a.towns:
+        seed, side, n = (int(v) for v in spec.split(":"))
+        if seed >= 100:
+            raise SystemExit(f"--towns {spec}: seed {seed} is a reporting seed; tuning uses seeds < 100")
+        d = a.work / f"s{seed}"
+        if not (d / "samples.jsonl").is_file() or sum(1 for _ in open(d / "samples.jsonl")) < n:
+            write_dataset(d, seed=seed, samples=n, level="noisy", town_size_m=float(side), overwrite=True)
+        rows = run_town(d, n, variants, a.near_m, a.rank_n)
+        print(f"town seed {seed}, {side} m, {n} queries")
+        print("\n".join(summary(rows, cands)), flush=True)
+        if a.noise:
+            first = rows[next(iter(variants))]
+            noise = first["noise"] / np.maximum(first["count"], 1)
+            print("  noise (mean squared z difference at the truth) per channel: rings x harmonics")
+            for c in range(noise.shape[0]):
+                print(f"    channel {c}: " + "  ".join("/".join(f"{x:.2f}" for x in ring) for ring in noise[c]))
+        for k in variants:
+            pooled[k]["rows"] += rows[k]["rows"]
+            pooled[k]["bytes"] = max(pooled[k]["bytes"], rows[k]["bytes"])
+        everything[spec] = {k: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in o.items()}
+                            for k, o in rows.items()}
+    print("pooled")
+    print("\n".join(summary(pooled, cands)))
+    if a.json:
+        a.json.write_text(json.dumps(everything, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    raise SystemExit(main())
