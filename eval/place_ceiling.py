@@ -16,7 +16,9 @@ x harmonics, instead of the noise weights), ``phase_weight``, ``pool``, ``candid
 (``place_marking_rings``, ``place_noise``, ...). ``old={"marking_rings": 0, "noise": {}}`` is the
 descriptor before session 9.
 ``--noise`` also prints, per descriptor dimension, the mean squared difference between a query's
-z-scored magnitudes and those of the place nearest its truth (the places' own spread is 1).
+z-scored magnitudes and those of the place nearest its truth (the places' own spread is 1), per
+town and pooled in the form of ``places.PLACE_NOISE`` (the table was fitted as the pooled noise
+of the ``mark2`` variant below over seeds 8, 9, 20, 21; the weights are ``(1 + f) / (noise + f)``).
 
 Session 9 (city_scale_notes.md, "Session 9, recall4"), tuning seeds only::
 
@@ -103,7 +105,8 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
             built[key] = (pi, time.process_time() - t)
         pi, bt = built[key]
         nbytes = sum(a.nbytes for a in pi.arrays().values())
-        out[name] = {"rows": [], "bytes": nbytes, "build_s": bt, "noise": None, "count": None}
+        out[name] = {"rows": [], "bytes": nbytes, "build_s": bt, "noise": None, "count": None,
+                     "names": [r.specs[c].name for c in pi.channels], "scale": pi.dim_scale(r.specs)}
     names = list(variants)
     for qi, s in enumerate(samples):
         inputs, _ = load_inputs(ds, s)
@@ -167,6 +170,7 @@ def main(argv=None) -> int:
     cfg = PyramidRetriever.Config()
     cands = {k: v.get("candidates", cfg.place_candidates) for k, v in variants.items()}
     pooled = {k: {"rows": [], "bytes": 0} for k in variants}
+    noise_sum = noise_cnt = noise_names = None
     everything = {}
     for spec in a.towns:
         seed, side, n = (int(v) for v in spec.split(":"))
@@ -178,12 +182,16 @@ def main(argv=None) -> int:
         rows = run_town(d, n, variants, a.near_m, a.rank_n)
         print(f"town seed {seed}, {side} m, {n} queries")
         print("\n".join(summary(rows, cands)), flush=True)
-        if a.noise:
-            first = rows[next(iter(variants))]
+        first = rows[next(iter(variants))]
+        if a.noise and first["noise"] is not None:
             noise = first["noise"] / np.maximum(first["count"], 1)
             print("  noise (mean squared z difference at the truth) per channel: rings x harmonics")
             for c in range(noise.shape[0]):
-                print(f"    channel {c}: " + "  ".join("/".join(f"{x:.2f}" for x in ring) for ring in noise[c]))
+                print(f"    {first['names'][c]}: " + "  ".join("/".join(f"{x:.2f}" for x in ring) for ring in noise[c]))
+        if first["noise"] is not None:
+            noise_sum = first["noise"] + noise_sum if noise_sum is not None else first["noise"]
+            noise_cnt = first["count"] + noise_cnt if noise_cnt is not None else first["count"]
+            noise_names = first["names"]
         for k in variants:
             pooled[k]["rows"] += rows[k]["rows"]
             pooled[k]["bytes"] = max(pooled[k]["bytes"], rows[k]["bytes"])
@@ -191,6 +199,16 @@ def main(argv=None) -> int:
                             for k, o in rows.items()}
     print("pooled")
     print("\n".join(summary(pooled, cands)))
+    if a.noise and noise_sum is not None:
+        # the pooled noise as places.PLACE_NOISE is written (a ring a variant did not describe: None)
+        mean = noise_sum / np.maximum(noise_cnt, 1)
+        built_scale = np.asarray(rows[next(iter(variants))]["scale"])
+        print("PLACE_NOISE = {")
+        for c, name in enumerate(noise_names):
+            per = ["None" if not (built_scale[c, r] > 0).any() else
+                   "(" + ", ".join(f"{x:.2f}" for x in mean[c, r]) + ")" for r in range(mean.shape[1])]
+            print(f'    "{name}": (' + ", ".join(per) + "),")
+        print("}")
     if a.json:
         a.json.write_text(json.dumps(everything, default=float))
     return 0

@@ -2,16 +2,20 @@
 
 Searching a city map exhaustively costs the coarse stage one FFT correlation per heading
 over the whole map, linear in its area. Instead every *place* of the map (a lattice of
-``stride_m``) is described, per area channel and each of ``rings`` concentric rings of
+``stride_m``) is described, per channel and each of ``rings`` concentric rings of
 the query disc, by the magnitudes of the ring's first circular harmonics (the ring mean is
 Scan Context's ring key; all are invariant to the unknown heading). A query's
 coefficients are taken over its *observed* pixels only, so occlusion does not bias the
 ring means; rings the query observed too little of are left out of the distance (the
-distance is over the ring prefix it did observe). Marking channels are not used:
-perception sees paint only near the car, so its ring means far out would be biased low.
+distance is over the ring prefix it did observe). Marking channels are described over
+their inner rings only: perception sees paint only near the car, so farther out their
+ring means would be biased low. Each dimension's squared distance is weighted by the
+inverse of its noise (:data:`PLACE_NOISE`, how far a query's descriptor lies from that of
+the place nearest its truth): the inner ring's harmonics, which the 8 m lattice offset
+alone turns over, count for little.
 
 :meth:`PlaceIndex.best` ranks every place by its exact distance to the query (one
-matrix-vector product; at 25 km^2 390,000 places x 60 dimensions), ranks the best of them
+matrix-vector product; at 25 km^2 390,000 places x 90 dimensions), ranks the best of them
 again with the distance their harmonics' *phases* add (the magnitudes cannot tell a
 junction from one with its rings turned against each other), and keeps the best place of
 each block of the map, so the candidates are distinct spots rather than the neighbours of
@@ -181,7 +185,7 @@ def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarr
 #: 8 m lattice; marking channels over their inner 2 rings. Fitted by ``eval/place_ceiling.py
 #: --noise`` on the noisy synthetic tuning towns (seeds 8, 9, 20, 21; 160 queries). The inner
 #: ring's harmonics 1-2 are noisier than the map's spread (the 10 m ring turns over within the
-#: 4-6 m between the truth and its nearest place): with the distance weighted by the inverse
+#: up to 5.7 m between the truth and its nearest place): with the distance weighted by the inverse
 #: noise they no longer outvote the outer rings.
 PLACE_NOISE: dict[str, tuple] = {
     "drivable_area": ((0.22, 1.37, 3.86), (0.08, 0.19, 0.34), (0.11, 0.12, 0.26), (0.11, 0.17, 0.23),
