@@ -30,7 +30,7 @@ import numpy as np
 import scipy.fft as sfft
 
 __all__ = ["rspectrum", "padded_rfft2", "template_spectrum", "irfft2_head", "fast_shape", "normalise",
-           "masked_ncc", "masked_ncc_local", "combine", "MapSpectrum", "joint_ncc", "joint_ncc_shared_var",
+           "masked_ncc", "masked_ncc_local", "masked_ncc_shifted", "combine", "MapSpectrum", "joint_ncc", "joint_ncc_shared_var",
            "joint_ncc_centre_var", "map_variance", "GroupedMapSpectrum", "channel_sum", "live_channels",
            "support_box"]
 
@@ -278,6 +278,107 @@ def _masked_ncc_box(patches, which, vals, wts, tix, *, span, known, min_var):
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
     return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4[tix], min_var=min_var, map_partly_known=known is not None)
+
+
+def masked_ncc_shifted(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
+                       span: int, groups: np.ndarray | None = None, known: np.ndarray | None = None,
+                       template: np.ndarray | None = None, min_var: float = 1e-4) -> np.ndarray:
+    """:func:`masked_ncc_local` by one product per template over every hypothesis that uses it.
+
+    The same sums as :func:`masked_ncc_local` (same arguments, same result up to the float
+    summation order), laid out the other way round: instead of copying each map patch once
+    per offset, each template is placed at every offset of a patch (zero elsewhere, built
+    once per template), and the patches of all its hypotheses are the rows of one product.
+    Cheaper when many hypotheses share few templates (the place search's rescore: a few
+    hundred pairs at a few dozen headings); :func:`masked_ncc_local` stays the kernel of
+    the refine and the window mode, whose scores it defines bit for bit.
+    """
+    wg = wts if wts.ndim == 4 else wts[:, None]
+    k_n = vals.shape[1]
+    groups = np.zeros(k_n, int) if wg.shape[1] == 1 else \
+        np.arange(k_n) if groups is None else np.asarray(groups)
+    if groups.shape != (k_n,) or (k_n and not 0 <= groups.min() <= groups.max() < wg.shape[1]):
+        raise ValueError(f"groups must give each of the {k_n} channels one of the {wg.shape[1]} weight groups, "
+                         f"got {groups.tolist()}")
+    which = np.asarray(which, np.intp).ravel()
+    used, tix = np.unique(np.arange(len(which)) if template is None else template, return_inverse=True)
+    tix = tix.ravel()
+    out = np.zeros((len(which), k_n, span, span), np.float32)
+    for g in range(wg.shape[1]):
+        chans = np.flatnonzero(groups == g)
+        box = support_box(np.any(wg[used, g] > 0, axis=0))
+        if len(chans) == 0 or box is None:
+            continue
+        (r0, r1), (c0, c1) = ((b.start, b.stop) for b in box)
+        out[:, chans] = _masked_ncc_shifted_box(
+            patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which,
+            vals[used[:, None], chans, r0:r1, c0:c1], wg[used, g:g + 1, r0:r1, c0:c1], tix, span=span,
+            known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1], min_var=min_var)
+    return out
+
+
+def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_var):
+    """:func:`masked_ncc_shifted` of channels sharing one weight, over a template box:
+    ``vals`` (T, K, h, w), ``wts`` (T, 1, h, w), ``tix`` (R,) the template of each hypothesis."""
+    from numpy.lib.stride_tricks import as_strided
+
+    t_n, k_n, sh, sw = vals.shape
+    r_n = len(which)
+    o = span * span
+    ph, pw = sh + span - 1, sw + span - 1
+    length = ph * pw
+    w4 = np.ascontiguousarray(np.broadcast_to(wts, vals.shape))
+    qq = _squared_values(vals, w4)
+    order = np.argsort(tix, kind="stable")  # hypotheses template by template
+    counts = np.bincount(tix, minlength=t_n)
+    starts = np.cumsum(counts) - counts
+    pats, of_patch = np.unique(which, return_inverse=True)
+    of_patch = of_patch.ravel()[order]
+    sub = np.ascontiguousarray(patches[pats], np.float32).reshape(len(pats), k_n, length)
+    sub_sq = sub * sub
+    if known is not None:
+        kn = np.ascontiguousarray(known[pats], np.float32).reshape(len(pats), length)
+        nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
+    a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
+    # per template, as the rows of one matrix per channel: its values at each of the o offsets
+    # of a patch, then its weight at each (zero where the template does not reach). Written
+    # through a strided view whose element (c, da, db, i, j) is slot (c, da, db)'s pixel
+    # (da + i, db + j), so a template is placed at all offsets in one assignment
+    nq = k_n if known is not None else 0
+    slots = np.zeros((k_n + 1 + nq, o, ph, pw), np.float32)
+    st = slots.strides
+    view = as_strided(slots, shape=(slots.shape[0], span, span, sh, sw),
+                      strides=(st[0], span * st[1] + st[2], st[1] + st[3], st[2], st[3]), writeable=True)
+    flat = slots.reshape(len(slots), o, length)
+    for u in np.flatnonzero(counts):
+        lo, hi = starts[u], starts[u] + counts[u]
+        n = hi - lo
+        view[:k_n] = vals[u][:, None, None]
+        view[k_n] = w4[u, 0]
+        if nq:
+            view[k_n + 1:] = qq[u][:, None, None]
+        ps = of_patch[lo:hi]
+        x = sub[ps]  # (n, K, L), in cache for the products that follow
+        # per channel, its values' sums: (K, n, L) x (K, L, o)
+        a[lo:hi] = _small_matmul(x.transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
+        # the map's sums under the weight, every channel in one product; then its squares'
+        b[lo:hi] = _small_matmul(x.reshape(n * k_n, length), flat[k_n].T).reshape(n, k_n, o)
+        b2[lo:hi] = _small_matmul(sub_sq[ps].reshape(n * k_n, length), flat[k_n].T).reshape(n, k_n, o)
+        if nq:
+            kk = _small_matmul(kn[ps], flat.reshape(-1, length).T).reshape(n, -1, o)
+            sq[lo:hi], nn[lo:hi], qsq[lo:hi] = kk[:, :k_n], kk[:, k_n:k_n + 1], kk[:, k_n + 1:]
+    back = np.empty(r_n, np.intp)
+    back[order] = np.arange(r_n)
+    shape = (r_n, k_n, span, span)
+    a, b, b2 = a[back].reshape(shape), b[back].reshape(shape), b2[back].reshape(shape)
+    if known is None:
+        nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
+        full = None
+    else:
+        nn = np.maximum(nn[back].reshape(shape), 1e-3)
+        sq, qsq = sq[back].reshape(shape), qsq[back].reshape(shape)
+        full = w4[tix]
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, full, min_var=min_var, map_partly_known=known is not None)
 
 
 def support_box(support: np.ndarray) -> tuple[slice, slice] | None:

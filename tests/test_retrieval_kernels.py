@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.fft as sfft
 
-from bevclassic.ncc import fast_shape, masked_ncc, masked_ncc_local, rspectrum
+from bevclassic.ncc import fast_shape, masked_ncc, masked_ncc_local, masked_ncc_shifted, rspectrum
 from bevclassic.retrieval._matched import matched_filter, matched_filter_quarter
 
 
@@ -64,3 +64,39 @@ def test_masked_ncc_local_equals_fft(with_known, boxes):
     assert got.shape == ref.shape == (5, k, span, span)
     assert np.abs(ref[:, 1]).max() > 0.05  # the second group is not flat
     np.testing.assert_allclose(got, ref, atol=1e-4)
+
+
+@pytest.mark.parametrize("with_known", [False, True])
+def test_masked_ncc_shifted_equals_local(with_known):
+    # hypotheses share templates and patches (one twice on one patch), templates of two weight
+    # groups, one a small off-centre box: the shifted layout gives masked_ncc_local's scores
+    rng = np.random.default_rng(2)
+    k, s, span = 4, 18, 3
+    size = s + span - 1
+    known = (rng.random((4, size, size)) > 0.2).astype(np.float32) if with_known else None
+    patches = rng.random((4, k, size, size)).astype(np.float32)
+    if with_known:
+        patches *= known[:, None]
+    which = np.array([0, 2, 2, 1, 0, 3, 3, 1])
+    template = np.array([1, 0, 2, 1, 1, 2, 0, 0])
+    groups = np.array([0, 1, 0, 1])
+    w = (rng.random((3, 2, s, s)) > 0.3).astype(np.float32) * rng.random((3, 2, s, s)).astype(np.float32)
+    w[:, 1] = 0.0
+    w[:, 1, 2:9, 10:16] = rng.random((3, 7, 6)) > 0.3
+    vals = rng.random((3, k, s, s)).astype(np.float32) * w[:, groups]
+    ref = masked_ncc_local(patches, which, vals, w, span=span, groups=groups, known=known, template=template)
+    got = masked_ncc_shifted(patches, which, vals, w, span=span, groups=groups, known=known, template=template)
+    assert got.shape == ref.shape == (8, k, span, span)
+    assert np.abs(ref[:, 1]).max() > 0.05 and np.abs(ref[:, 0]).max() > 0.05
+    np.testing.assert_allclose(got, ref, rtol=0, atol=2e-6)
+    with pytest.raises(ValueError, match="groups"):
+        masked_ncc_shifted(patches, which, vals, w, span=span, groups=np.array([0, 1, 0, 2]), template=template)
+
+
+def test_place_rescore_kernel_option():
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    assert PyramidRetriever.Config().place_rescore_kernel == "shifted"
+    PyramidRetriever.Config(place_rescore_kernel="local")
+    with pytest.raises(ValueError, match="place_rescore_kernel"):
+        PyramidRetriever.Config(place_rescore_kernel="fft")

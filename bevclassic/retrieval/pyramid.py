@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -61,7 +62,7 @@ from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
 from . import places as P
-from ..ncc import combine, fast_shape, masked_ncc_local, rspectrum
+from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rspectrum
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
 from .correlation import build_candidates, default_channels
 
@@ -331,6 +332,10 @@ class PyramidRetriever:
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
         place_refine_search_m: float = option(4.0, ge=0.0)
+        #: the rescore's kernel: ``"shifted"`` (:func:`~bevclassic.ncc.masked_ncc_shifted`, one product
+        #: per heading over the pairs at it) or ``"local"`` (:func:`~bevclassic.ncc.masked_ncc_local`,
+        #: the refine's); the same scores up to the float summation order
+        place_rescore_kernel: Literal["shifted", "local"] = "shifted"
 
         def __post_init__(self):
             if self.place_harmonics < 0:
@@ -347,6 +352,8 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
+            if self.place_rescore_kernel not in ("shifted", "local"):
+                raise ValueError(f"place_rescore_kernel must be 'shifted' or 'local', got {self.place_rescore_kernel!r}")
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
             if self.place_headings > self.coarse_rotations:
@@ -588,7 +595,7 @@ class PyramidRetriever:
         span = cfg.place_rescore_span_deg
         hyps = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
                                   resolution=cfg.fine_resolution, search_m=cfg.place_rescore_m, span_deg=span,
-                                  step_deg=span if span > 0 else cfg.fine_step_deg)
+                                  step_deg=span if span > 0 else cfg.fine_step_deg, kernel=cfg.place_rescore_kernel)
         hyps = [h for h in hyps if h is not None]
         if not hyps:
             return []
@@ -707,14 +714,14 @@ class PyramidRetriever:
         return [found[i] for i in range(len(centres))]
 
     def _local_search(self, q: F.QueryPyramid, canvas: LocalCanvas, pos: C.Positions, centres, yaws, weights,
-                      active, support, *, resolution, search_m, span_deg, step_deg):
+                      active, support, *, resolution, search_m, span_deg, step_deg, kernel: str = "local"):
         """Exact masked NCC around each (position, heading) hypothesis.
 
         ``centres`` are position indices ``(i, j)`` of ``pos`` (the canvas's positions),
         ``yaws`` one heading per centre. Each is searched over +-``search_m`` and
         +-``span_deg`` in ``step_deg`` steps, with sub-pixel and sub-step peaks by parabola.
         Returns one ``(score, cell, x, y, yaw)`` per hypothesis, ``None`` where no offset
-        lies inside the window.
+        lies inside the window. ``kernel``: as ``place_rescore_kernel``.
         """
         t = int(math.ceil(search_m / resolution))
         nrot = int(round(span_deg / step_deg))
@@ -725,10 +732,11 @@ class PyramidRetriever:
             raise InputError(f"index was built for a {canvas.extra - 1} px local search, this retriever needs "
                              f"{t} px; rebuild it with prepare()", key="search_m")
         score = self._local_scores(q, canvas, centres, yaws, offs, weights, active, support, resolution=resolution,
-                                   t=t)
+                                   t=t, kernel=kernel)
         return self._local_peaks(score, pos, centres, yaws, offs, t, math.radians(step_deg))
 
-    def _local_scores(self, q, canvas: LocalCanvas, centres, yaws, offs, weights, active, support, *, resolution, t):
+    def _local_scores(self, q, canvas: LocalCanvas, centres, yaws, offs, weights, active, support, *, resolution, t,
+                      kernel: str = "local"):
         """Combined masked NCC of each centre at each of its headings ``yaws[p] + offs`` over
         +-``t`` pixels: (len(centres), len(offs), 2t + 1, 2t + 1) float32."""
         cfg = self.config
@@ -744,27 +752,41 @@ class PyramidRetriever:
                 r0, c0 = e + fi - t, e + fj - t
                 patches.append(canvas.channels[:, r0:r0 + size, c0:c0 + size])
                 known.append(canvas.valid[r0:r0 + size, c0:c0 + size])
-        yaws_all = [y + o for y in yaws for o in offs]
+        yaws_all = np.array([y + o for y in yaws for o in offs], float)
         patches = np.stack(patches)
         known = np.stack(known)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         # pairs of one road direction share their headings: each template is made once
-        uniq, tix = np.unique(np.asarray(yaws_all, float), return_inverse=True)
+        if kernel == "local":
+            uniq, tix = np.unique(yaws_all, return_inverse=True)
+        else:
+            # headings equal but for rounding (a mode 10 deg on, 5 deg back) are one template, and
+            # a hypothesis twice on one patch is scored once
+            _, first, tix = np.unique(np.round(yaws_all, 9), return_index=True, return_inverse=True)
+            uniq = yaws_all[first]
+        tix = tix.ravel()
         vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
         # inactive channels weigh 0 in ``combine``: their NCC is not computed (left 0)
         act = np.flatnonzero(active)
         patches, groups = patches[:, act], support[1][act]
         vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
-        ncc = np.zeros((len(which), len(active), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
         # few offsets per template: direct sums are cheaper than padded FFT correlations
         for sel, kn in ((~edge, None), (edge, known)):  # patches reaching past the map: map-masked NCC
-            if sel.any():
-                part = masked_ncc_local(patches, which[sel], vals, wts, span=span, groups=groups, known=kn,
-                                        template=tix.ravel()[sel])
-                ncc[np.ix_(np.flatnonzero(sel), act)] = part
-                score[sel] = combine(ncc[sel], weights, active)
+            if not sel.any():
+                continue
+            if kernel == "local":
+                ncc = np.zeros((int(sel.sum()), len(active), span, span), np.float32)
+                ncc[:, act] = masked_ncc_local(patches, which[sel], vals, wts, span=span, groups=groups, known=kn,
+                                               template=tix[sel])
+                score[sel] = combine(ncc, weights, active)
+            else:
+                pairs, back = np.unique(np.stack([which[sel], tix[sel]], 1), axis=0, return_inverse=True)
+                ncc = np.zeros((len(pairs), len(active), span, span), np.float32)
+                ncc[:, act] = masked_ncc_shifted(patches, pairs[:, 0], vals, wts, span=span, groups=groups, known=kn,
+                                                 template=pairs[:, 1])
+                score[sel] = combine(ncc, weights, active)[back.ravel()]
         return score.reshape(len(centres), len(offs), span, span)
 
     @staticmethod
