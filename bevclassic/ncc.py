@@ -327,58 +327,67 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
     o = span * span
     ph, pw = sh + span - 1, sw + span - 1
     length = ph * pw
-    w4 = np.ascontiguousarray(np.broadcast_to(wts, vals.shape))
-    qq = _squared_values(vals, w4)
+    # w q^2 as _squared_values computes it, the weight broadcast over the channels
+    qq = vals * vals
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(qq, wts, out=qq)
+    np.copyto(qq, 0.0, where=~(wts > 1e-6))
     order = np.argsort(tix, kind="stable")  # hypotheses template by template
     counts = np.bincount(tix, minlength=t_n)
     starts = np.cumsum(counts) - counts
     pats, of_patch = np.unique(which, return_inverse=True)
     of_patch = of_patch.ravel()[order]
-    sub = np.ascontiguousarray(patches[pats], np.float32).reshape(len(pats), k_n, length)
-    sub_sq = sub * sub
+    # each patch and its square side by side: the map's sums and its squares' under a weight
+    # are then one product
+    sub = np.empty((len(pats), 2, k_n, length), np.float32)
+    sub[:, 0] = patches[pats].reshape(len(pats), k_n, length)
+    np.multiply(sub[:, 0], sub[:, 0], out=sub[:, 1])
     if known is not None:
         kn = np.ascontiguousarray(known[pats], np.float32).reshape(len(pats), length)
         nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
-    a, b, b2 = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
+    a = np.empty((r_n, k_n, o), np.float32)
+    bb = np.empty((r_n, 2, k_n, o), np.float32)
     # per template, as the rows of one matrix per channel: its values at each of the o offsets
-    # of a patch, then its weight at each (zero where the template does not reach). Written
-    # through a strided view whose element (c, da, db, i, j) is slot (c, da, db)'s pixel
-    # (da + i, db + j), so a template is placed at all offsets in one assignment
+    # of a patch, then its weight (then, with ``known``, its squared values; zero where the
+    # template does not reach). Written through a strided view whose element (c, da, db, i, j)
+    # is slot (c, da, db)'s pixel (da + i, db + j): a template takes all its offsets in one
+    # assignment, and the pixels it does not reach stay 0 for every template
     nq = k_n if known is not None else 0
     slots = np.zeros((k_n + 1 + nq, o, ph, pw), np.float32)
     st = slots.strides
-    view = as_strided(slots, shape=(slots.shape[0], span, span, sh, sw),
+    view = as_strided(slots, shape=(len(slots), span, span, sh, sw),
                       strides=(st[0], span * st[1] + st[2], st[1] + st[3], st[2], st[3]), writeable=True)
     flat = slots.reshape(len(slots), o, length)
     for u in np.flatnonzero(counts):
         lo, hi = starts[u], starts[u] + counts[u]
         n = hi - lo
         view[:k_n] = vals[u][:, None, None]
-        view[k_n] = w4[u, 0]
+        view[k_n] = wts[u, 0]
         if nq:
             view[k_n + 1:] = qq[u][:, None, None]
         ps = of_patch[lo:hi]
-        x = sub[ps]  # (n, K, L), in cache for the products that follow
+        x = sub[ps]  # (n, 2, K, L), in cache for the products that follow
         # per channel, its values' sums: (K, n, L) x (K, L, o)
-        a[lo:hi] = _small_matmul(x.transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
-        # the map's sums under the weight, every channel in one product; then its squares'
-        b[lo:hi] = _small_matmul(x.reshape(n * k_n, length), flat[k_n].T).reshape(n, k_n, o)
-        b2[lo:hi] = _small_matmul(sub_sq[ps].reshape(n * k_n, length), flat[k_n].T).reshape(n, k_n, o)
+        a[lo:hi] = _small_matmul(x[:, 0].transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
+        # the map's and its squares' sums under the weight, every channel in one product
+        bb[lo:hi] = _small_matmul(x.reshape(n * 2 * k_n, length), flat[k_n].T).reshape(n, 2, k_n, o)
         if nq:
             kk = _small_matmul(kn[ps], flat.reshape(-1, length).T).reshape(n, -1, o)
             sq[lo:hi], nn[lo:hi], qsq[lo:hi] = kk[:, :k_n], kk[:, k_n:k_n + 1], kk[:, k_n + 1:]
     back = np.empty(r_n, np.intp)
     back[order] = np.arange(r_n)
     shape = (r_n, k_n, span, span)
-    a, b, b2 = a[back].reshape(shape), b[back].reshape(shape), b2[back].reshape(shape)
+    a, b, b2 = a[back].reshape(shape), bb[back, 0].reshape(shape), bb[back, 1].reshape(shape)
     if known is None:
         nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
-        full = None
-    else:
-        nn = np.maximum(nn[back].reshape(shape), 1e-3)
-        sq, qsq = sq[back].reshape(shape), qsq[back].reshape(shape)
-        full = w4[tix]
-    return _ncc_from_moments(a, b, b2, nn, sq, qsq, full, min_var=min_var, map_partly_known=known is not None)
+        return _ncc_from_moments(a, b, b2, nn, sq, qsq, None, min_var=min_var, map_partly_known=False)
+    nn = np.maximum(nn[back].reshape(shape), 1e-3)
+    sq, qsq = sq[back].reshape(shape), qsq[back].reshape(shape)
+    out = _ncc_from_moments(a, b, b2, nn, sq, qsq, None, min_var=min_var, map_partly_known=False)
+    # scaled by the known share of the support, as _ncc_from_moments does with the map partly known
+    full = np.maximum(wts.sum((2, 3)), 1e-6)[tix][..., None, None]
+    out *= np.clip(nn / full, 0.0, 1.0)
+    return out
 
 
 def support_box(support: np.ndarray) -> tuple[slice, slice] | None:

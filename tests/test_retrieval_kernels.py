@@ -100,3 +100,21 @@ def test_place_rescore_kernel_option():
     PyramidRetriever.Config(place_rescore_kernel="local")
     with pytest.raises(ValueError, match="place_rescore_kernel"):
         PyramidRetriever.Config(place_rescore_kernel="fft")
+
+
+def test_heading_modes_rows_equal_heading_modes():
+    # rows with ties, untested (-inf) headings and fewer maxima than asked for: the same modes as
+    # heading_modes row by row, bit for bit
+    from bevclassic.retrieval._common import heading_modes, yaw_grid
+    from bevclassic.retrieval.pyramid import _heading_modes_rows
+
+    rng = np.random.default_rng(3)
+    yaws = yaw_grid(36)
+    prof = rng.random((200, 36)).astype(np.float32)
+    prof[::3, rng.integers(0, 36, 30)] = -np.inf
+    prof[1::4] = np.round(prof[1::4] * 4) / 4  # ties
+    prof[2] = -np.inf
+    prof[5] = 0.5
+    for k, sep in ((2, np.radians(30.0)), (3, np.radians(10.0)), (1, 0.0)):
+        got = _heading_modes_rows(prof, yaws, k, sep)
+        assert got == [heading_modes(p, yaws, k, min_separation=sep) for p in prof]

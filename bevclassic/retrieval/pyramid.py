@@ -563,13 +563,16 @@ class PyramidRetriever:
         # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
         # as many places that score best
         wanted = cfg.place_rescore_pairs or cfg.max_pairs
-        for p in np.argsort(-best.max(1), kind="stable")[:wanted]:
-            a, b = divmod(int(at[p]), span)
-            profile = vol[p, :, a, b]
-            if heads is not None:  # headings not tested cannot be modes
-                profile = np.full(len(yaws), -np.inf, np.float32)
-                profile[heads[p]] = vol[p, :, a, b]
-            for yaw, s in C.heading_modes(profile, yaws, cfg.headings_per_peak, min_separation=sep):
+        top = np.argsort(-best.max(1), kind="stable")[:wanted]
+        a_b = np.divmod(at[top], span)
+        profiles = vol[top, :, a_b[0], a_b[1]]
+        if heads is not None:  # headings not tested cannot be modes
+            full = np.full((len(top), len(yaws)), -np.inf, np.float32)
+            full[np.arange(len(top))[:, None], heads[top]] = profiles
+            profiles = full
+        modes = _heading_modes_rows(profiles, yaws, cfg.headings_per_peak, sep)
+        for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
+            for yaw, s in found:
                 if np.isfinite(s):
                     pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
             if cfg.place_rescore_pairs and len(pairs) >= wanted:
@@ -703,15 +706,21 @@ class PyramidRetriever:
     def _search_hypotheses(self, q, canvas: LocalCanvas, pos: C.Positions, centres, yaws, reaches, weights, active,
                            support, *, resolution, span_deg, step_deg):
         """:meth:`_local_search` of each centre over its own reach (``reaches``, metres), in
-        the centres' order."""
+        the centres' order. A hypothesis given twice (the place search's pairs of two places can
+        meet at one pose and heading) is searched once."""
         found = {}
+        first = {}
+        for i, key in enumerate(zip(centres, yaws, reaches)):
+            first.setdefault(key, i)
         for reach in dict.fromkeys(reaches):
-            part = [i for i, r in enumerate(reaches) if r == reach]
+            part = [i for i, r in enumerate(reaches) if r == reach and first[(centres[i], yaws[i], r)] == i]
             hyps = self._local_search(q, canvas, pos, [centres[i] for i in part], [yaws[i] for i in part], weights,
                                       active, support, resolution=resolution, search_m=reach, span_deg=span_deg,
                                       step_deg=step_deg)
             found.update(zip(part, hyps))
-        return [found[i] for i in range(len(centres))]
+        # a repeat is its own tuple: the re-rank tells hypotheses apart by identity
+        return [found[i] if first[key] == i else None if found[first[key]] is None else tuple(list(found[first[key]]))
+                for i, key in enumerate(zip(centres, yaws, reaches))]
 
     def _local_search(self, q: F.QueryPyramid, canvas: LocalCanvas, pos: C.Positions, centres, yaws, weights,
                       active, support, *, resolution, search_m, span_deg, step_deg, kernel: str = "local"):
@@ -862,6 +871,42 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
+
+
+def _heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, sep: float) -> list[list[tuple[float, float]]]:
+    """:func:`~bevclassic.retrieval._common.heading_modes` of each row of ``profiles`` (M, len(yaws)),
+    the same modes in the same order (the same sort per row, the same separation test), with the
+    array work done for all rows at once."""
+    from ..geometry import wrap_angle
+
+    p = np.asarray(profiles, float)
+    is_max = (p >= np.roll(p, 1, 1)) & (p >= np.roll(p, -1, 1))
+    order = np.argsort(-p, axis=1)
+    yl = [float(y) for y in yaws]
+    wrapped = [float(wrap_angle(y)) for y in yl]
+    far: dict[tuple[int, int], bool] = {}  # separation of lattice headings i, j, as heading_modes tests it
+    out = []
+    for row, ranked, ism in zip(p.tolist(), order.tolist(), is_max.tolist()):
+        found: list[tuple[float, float]] = []
+        idx: list[int] = []
+        for i in ranked:
+            if not ism[i]:
+                continue
+            ok = True
+            for j in idx:
+                f = far.get((i, j))
+                if f is None:
+                    f = far[(i, j)] = abs(wrap_angle(yl[i] - wrapped[j])) >= sep
+                if not f:
+                    ok = False
+                    break
+            if ok:
+                found.append((wrapped[i], row[i]))
+                idx.append(i)
+            if len(found) == k:
+                break
+        out.append(found)
+    return out
 
 
 def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
