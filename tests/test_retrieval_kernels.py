@@ -93,13 +93,20 @@ def test_masked_ncc_shifted_equals_local(with_known):
         masked_ncc_shifted(patches, which, vals, w, span=span, groups=np.array([0, 1, 0, 2]), template=template)
 
 
-def test_place_rescore_kernel_option():
+def test_place_kernel_option():
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import preset
     from bevclassic.retrieval.pyramid import PyramidRetriever
 
-    assert PyramidRetriever.Config().place_rescore_kernel == "shifted"
-    PyramidRetriever.Config(place_rescore_kernel="local")
-    with pytest.raises(ValueError, match="place_rescore_kernel"):
-        PyramidRetriever.Config(place_rescore_kernel="fft")
+    assert PyramidRetriever.Config().place_kernel == "batched"
+    PyramidRetriever.Config(place_kernel="reference")
+    with pytest.raises(ValueError, match="place_kernel"):
+        PyramidRetriever.Config(place_kernel="fft")
+    cfg = preset("fast")
+    cfg["retriever"]["options"] = {"place_kernel": "fft"}
+    with pytest.raises(ConfigError, match="place_kernel"):
+        Localizer(cfg)
 
 
 def test_heading_modes_rows_equal_heading_modes():
@@ -118,3 +125,31 @@ def test_heading_modes_rows_equal_heading_modes():
     for k, sep in ((2, np.radians(30.0)), (3, np.radians(10.0)), (1, 0.0)):
         got = _heading_modes_rows(prof, yaws, k, sep)
         assert got == [heading_modes(p, yaws, k, min_separation=sep) for p in prof]
+
+
+def test_local_matched_filter_runs_equal_per_heading():
+    # headings in runs of 3 consecutive indices (wrapping past the last template, a place whose two
+    # modes coincide): one product per run gives the per-heading products' scores
+    from bevclassic.retrieval.places import heading_indices, local_matched_filter
+
+    rng = np.random.default_rng(4)
+    r_n, k, s, span = 12, 3, 9, 5
+    t = rng.standard_normal((r_n, k, s, s)).astype(np.float32)
+    t[:, 1] = 0.0  # a channel the query did not observe
+    coarse = rng.standard_normal((k, 60, 60)).astype(np.float32)
+    corners = [(int(a), int(b)) for a, b in rng.integers(0, 60 - s - span + 2, (30, 2))]
+    prof = rng.random((30, r_n))
+    prof[0] = np.cos(np.linspace(0, 2 * np.pi, r_n, endpoint=False))  # one maximum: its mode twice
+    prof[1, -1] = 5.0  # a mode on the last heading: its run wraps
+    heads = heading_indices(prof, 2, 1)
+    assert (heads[0, :3] == heads[0, 3:]).all() and (heads[1] == 0).any() and (heads[1] == r_n - 1).any()
+    ref = local_matched_filter(t, coarse, corners, span, heads)
+    got = local_matched_filter(t, coarse, corners, span, heads, run=3)
+    brute = np.array([[[[(t[h] * coarse[:, r + a:r + a + s, c + b:c + b + s]).sum() for b in range(span)]
+                        for a in range(span)] for h in hs] for (r, c), hs in zip(corners, heads)])
+    np.testing.assert_allclose(ref, brute, atol=1e-4)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="runs"):
+        local_matched_filter(t, coarse, corners, span, heads[:, ::-1], run=3)
+    with pytest.raises(ValueError, match="run must"):
+        local_matched_filter(t, coarse, corners, span, heads, run=4)

@@ -263,11 +263,13 @@ def heading_indices(profiles: np.ndarray, modes: int, spread: int) -> np.ndarray
 
 
 def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, span: int,
-                         headings: np.ndarray | None = None) -> np.ndarray:
+                         headings: np.ndarray | None = None, run: int = 1) -> np.ndarray:
     """Matched-filter scores of ``templates`` (R, K, S, S) on ``span x span`` offsets of the whitened
     coarse canvas (K, H, W) from each top-left corner ``(r, c)`` in ``corners`` -> (P, R, span, span);
-    with ``headings`` (P, m) only those templates per corner -> (P, m, span, span)."""
-    from numpy.lib.stride_tricks import sliding_window_view
+    with ``headings`` (P, m) only those templates per corner -> (P, m, span, span). ``run`` > 1: each
+    corner's headings come in runs of ``run`` consecutive template indices (circularly, as
+    :func:`heading_indices` gives them, ``run = 2 spread + 1``), and each run is one product."""
+    from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
     from ..ncc import live_channels
 
@@ -277,22 +279,49 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     t = templates[:, live]
     r_n, k_n, s, _ = t.shape
     w = s + span - 1
+    o = span * span
     heads = np.broadcast_to(np.arange(r_n), (len(corners), r_n)) if headings is None else np.asarray(headings)
-    out = np.empty((len(corners), heads.shape[1], span * span), np.float32)
+    if run < 1 or heads.shape[1] % run:
+        raise ValueError(f"run must be >= 1 and divide the {heads.shape[1]} headings per corner, got {run}")
+    out = np.empty((len(corners), heads.shape[1], o), np.float32)
     if not len(corners):
         return out.reshape(0, heads.shape[1], span, span)
     # one row per place: its (K, w, w) patch of the canvas, gathered in one indexing
     r0, c0 = np.asarray(corners, np.intp).reshape(-1, 2).T
     windows = sliding_window_view(coarse, (w, w), axis=(1, 2)).transpose(1, 2, 0, 3, 4)  # (H', W', K, w, w)
     patches = np.asarray(windows[r0[:, None], c0[:, None], live[None, :]], np.float32).reshape(len(corners), -1)
-    # per heading, its template at every offset of a patch (zero elsewhere), as the rows of one
-    # matrix: the places testing that heading are then one product (P_h, K w w) x (K w w, span^2).
-    # A product per place instead would copy its patch span^2 times for only m template columns
-    shifted = np.zeros((span, span, k_n, w, w), np.float32)
-    for h in np.unique(heads):
-        p, slot = np.nonzero(heads == h)
-        for a in range(span):
-            for b in range(span):
-                shifted[a, b, :, a:a + s, b:b + s] = t[h]
-        out[p, slot] = patches[p] @ shifted.reshape(span * span, -1).T
+    if run == 1:
+        # per heading, its template at every offset of a patch (zero elsewhere), as the rows of one
+        # matrix: the places testing that heading are then one product (P_h, K w w) x (K w w, span^2).
+        # A product per place instead would copy its patch span^2 times for only m template columns
+        shifted = np.zeros((span, span, k_n, w, w), np.float32)
+        for h in np.unique(heads):
+            p, slot = np.nonzero(heads == h)
+            for a in range(span):
+                for b in range(span):
+                    shifted[a, b, :, a:a + s, b:b + s] = t[h]
+            out[p, slot] = patches[p] @ shifted.reshape(o, -1).T
+        return out.reshape(len(corners), heads.shape[1], span, span)
+    # runs: each place's patch is gathered once per run, not once per heading, and a run's
+    # headings are the columns of one product (P_run, K w w) x (K w w, run span^2). The shifted
+    # templates sit in a bank extended by run - 1 headings past the last (circularly), so that
+    # every run is a slice of it
+    runs = heads.reshape(len(heads), -1, run)
+    start = runs[:, :, 0]
+    if not (runs == (start[..., None] + np.arange(run)) % r_n).all():
+        raise ValueError("headings must come in runs of consecutive template indices (mod the templates)")
+    need = np.unique((start[..., None] + np.arange(run)).ravel())
+    bank = np.zeros((r_n + run - 1, o, k_n, w, w), np.float32)
+    st = bank.strides
+    # element (h, a, b, c, i, j) is bank[h, a span + b, c, a + i, b + j]: every offset in one write
+    view = as_strided(bank, shape=(len(bank), span, span, k_n, s, s),
+                      strides=(st[0], span * st[1] + st[3], st[1] + st[4], st[2], st[3], st[4]), writeable=True)
+    for j in need:
+        view[j] = t[j % r_n][None, None]
+    flat = bank.reshape(len(bank), o, -1)
+    for h0 in np.unique(start):
+        p, g = np.nonzero(start == h0)
+        once, again = np.unique(p, return_inverse=True)  # both modes of a place may be one
+        scores = (patches[once] @ flat[h0:h0 + run].reshape(run * o, -1).T).reshape(len(once), run, o)
+        out[p[:, None], g[:, None] * run + np.arange(run)] = scores[again.ravel()]
     return out.reshape(len(corners), heads.shape[1], span, span)

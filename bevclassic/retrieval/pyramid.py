@@ -332,10 +332,12 @@ class PyramidRetriever:
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
         place_refine_search_m: float = option(4.0, ge=0.0)
-        #: the rescore's kernel: ``"shifted"`` (:func:`~bevclassic.ncc.masked_ncc_shifted`, one product
-        #: per heading over the pairs at it) or ``"local"`` (:func:`~bevclassic.ncc.masked_ncc_local`,
-        #: the refine's); the same scores up to the float summation order
-        place_rescore_kernel: Literal["shifted", "local"] = "shifted"
+        #: the place search's kernels, the same scores up to the float summation order: ``"batched"``
+        #: (the rescore by :func:`~bevclassic.ncc.masked_ncc_shifted`, one product per heading over the
+        #: pairs at it; the place filter one product per run of headings) or ``"reference"`` (the
+        #: rescore by the refine's :func:`~bevclassic.ncc.masked_ncc_local`, the filter one product
+        #: per heading)
+        place_kernel: Literal["batched", "reference"] = "batched"
 
         def __post_init__(self):
             if self.place_harmonics < 0:
@@ -352,8 +354,8 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
-            if self.place_rescore_kernel not in ("shifted", "local"):
-                raise ValueError(f"place_rescore_kernel must be 'shifted' or 'local', got {self.place_rescore_kernel!r}")
+            if self.place_kernel not in ("batched", "reference"):
+                raise ValueError(f"place_kernel must be 'batched' or 'reference', got {self.place_kernel!r}")
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
             if self.place_headings > self.coarse_rotations:
@@ -547,7 +549,9 @@ class PyramidRetriever:
         ci, cj = np.array(pc.indices_of(chosen), int).reshape(-1, 2).T
         ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
         # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
-        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads)
+        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads,
+                                     run=1 if heads is None or cfg.place_kernel == "reference" else
+                                     2 * cfg.place_heading_spread + 1)
         best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
         off = np.arange(span) - t
         rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
@@ -598,7 +602,8 @@ class PyramidRetriever:
         span = cfg.place_rescore_span_deg
         hyps = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
                                   resolution=cfg.fine_resolution, search_m=cfg.place_rescore_m, span_deg=span,
-                                  step_deg=span if span > 0 else cfg.fine_step_deg, kernel=cfg.place_rescore_kernel)
+                                  step_deg=span if span > 0 else cfg.fine_step_deg,
+                                  kernel="local" if cfg.place_kernel == "reference" else "shifted")
         hyps = [h for h in hyps if h is not None]
         if not hyps:
             return []
@@ -730,7 +735,8 @@ class PyramidRetriever:
         ``yaws`` one heading per centre. Each is searched over +-``search_m`` and
         +-``span_deg`` in ``step_deg`` steps, with sub-pixel and sub-step peaks by parabola.
         Returns one ``(score, cell, x, y, yaw)`` per hypothesis, ``None`` where no offset
-        lies inside the window. ``kernel``: as ``place_rescore_kernel``.
+        lies inside the window. ``kernel``: ``"local"`` (:func:`~bevclassic.ncc.masked_ncc_local`) or
+        ``"shifted"`` (:func:`~bevclassic.ncc.masked_ncc_shifted`, see ``place_kernel``).
         """
         t = int(math.ceil(search_m / resolution))
         nrot = int(round(span_deg / step_deg))
