@@ -123,7 +123,7 @@ def test_heading_modes_rows_equal_heading_modes():
     prof[2] = -np.inf
     prof[5] = 0.5
     for k, sep in ((2, np.radians(30.0)), (3, np.radians(10.0)), (1, 0.0)):
-        got = _heading_modes_rows(prof, yaws, k, sep)
+        got = list(_heading_modes_rows(prof, yaws, k, sep))
         assert got == [heading_modes(p, yaws, k, min_separation=sep) for p in prof]
 
 

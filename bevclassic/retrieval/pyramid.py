@@ -879,10 +879,10 @@ class PyramidRetriever:
         return cells, entries
 
 
-def _heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, sep: float) -> list[list[tuple[float, float]]]:
+def _heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, sep: float):
     """:func:`~bevclassic.retrieval._common.heading_modes` of each row of ``profiles`` (M, len(yaws)),
     the same modes in the same order (the same sort per row, the same separation test), with the
-    array work done for all rows at once."""
+    array work done for all rows at once; yielded row by row (a caller may stop early)."""
     from ..geometry import wrap_angle
 
     p = np.asarray(profiles, float)
@@ -891,7 +891,6 @@ def _heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, sep: flo
     yl = [float(y) for y in yaws]
     wrapped = [float(wrap_angle(y)) for y in yl]
     far: dict[tuple[int, int], bool] = {}  # separation of lattice headings i, j, as heading_modes tests it
-    out = []
     for row, ranked, ism in zip(p.tolist(), order.tolist(), is_max.tolist()):
         found: list[tuple[float, float]] = []
         idx: list[int] = []
@@ -911,8 +910,7 @@ def _heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, sep: flo
                 idx.append(i)
             if len(found) == k:
                 break
-        out.append(found)
-    return out
+        yield found
 
 
 def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
