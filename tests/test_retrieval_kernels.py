@@ -136,6 +136,7 @@ def test_local_matched_filter_runs_equal_per_heading():
     r_n, k, s, span = 12, 3, 9, 5
     t = rng.standard_normal((r_n, k, s, s)).astype(np.float32)
     t[:, 1] = 0.0  # a channel the query did not observe
+    t[:, 2, :2] = t[:, 2, :, 6:] = 0.0  # a channel on a box of its own (markings near the car)
     coarse = rng.standard_normal((k, 60, 60)).astype(np.float32)
     corners = [(int(a), int(b)) for a, b in rng.integers(0, 60 - s - span + 2, (30, 2))]
     prof = rng.random((30, r_n))

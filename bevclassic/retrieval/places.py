@@ -286,11 +286,11 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     out = np.empty((len(corners), heads.shape[1], o), np.float32)
     if not len(corners):
         return out.reshape(0, heads.shape[1], span, span)
-    # one row per place: its (K, w, w) patch of the canvas, gathered in one indexing
     r0, c0 = np.asarray(corners, np.intp).reshape(-1, 2).T
-    windows = sliding_window_view(coarse, (w, w), axis=(1, 2)).transpose(1, 2, 0, 3, 4)  # (H', W', K, w, w)
-    patches = np.asarray(windows[r0[:, None], c0[:, None], live[None, :]], np.float32).reshape(len(corners), -1)
     if run == 1:
+        # one row per place: its (K, w, w) patch of the canvas, gathered in one indexing
+        windows = sliding_window_view(coarse, (w, w), axis=(1, 2)).transpose(1, 2, 0, 3, 4)  # (H', W', K, w, w)
+        patches = np.asarray(windows[r0[:, None], c0[:, None], live[None, :]], np.float32).reshape(len(corners), -1)
         # per heading, its template at every offset of a patch (zero elsewhere), as the rows of one
         # matrix: the places testing that heading are then one product (P_h, K w w) x (K w w, span^2).
         # A product per place instead would copy its patch span^2 times for only m template columns
@@ -303,25 +303,39 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
             out[p, slot] = patches[p] @ shifted.reshape(o, -1).T
         return out.reshape(len(corners), heads.shape[1], span, span)
     # runs: each place's patch is gathered once per run, not once per heading, and a run's
-    # headings are the columns of one product (P_run, K w w) x (K w w, run span^2). The shifted
-    # templates sit in a bank extended by run - 1 headings past the last (circularly), so that
-    # every run is a slice of it
+    # headings are the columns of one product (P_run, L) x (L, run span^2). Each channel takes
+    # only the box its templates cover (plus the offsets): the marking channels' disc is often a
+    # quarter of the template, and every template has a zero rim. The shifted templates sit in a
+    # bank extended by run - 1 headings past the last (circularly), so that every run is a slice
     runs = heads.reshape(len(heads), -1, run)
     start = runs[:, :, 0]
     if not (runs == (start[..., None] + np.arange(run)) % r_n).all():
         raise ValueError("headings must come in runs of consecutive template indices (mod the templates)")
+    from ..ncc import support_box
+
+    boxes = [support_box(np.any(t[:, c] != 0, axis=0)) or (slice(0, s), slice(0, s)) for c in range(k_n)]
+    sizes = [(b[0].stop - b[0].start + span - 1, b[1].stop - b[1].start + span - 1) for b in boxes]
+    ends = np.cumsum([h * w_ for h, w_ in sizes])
+    length = int(ends[-1])
+    rows = np.empty((len(corners), length), np.float32)  # each place's cropped channels, side by side
     need = np.unique((start[..., None] + np.arange(run)).ravel())
-    bank = np.zeros((r_n + run - 1, o, k_n, w, w), np.float32)
-    st = bank.strides
-    # element (h, a, b, c, i, j) is bank[h, a span + b, c, a + i, b + j]: every offset in one write
-    view = as_strided(bank, shape=(len(bank), span, span, k_n, s, s),
-                      strides=(st[0], span * st[1] + st[3], st[1] + st[4], st[2], st[3], st[4]), writeable=True)
-    for j in need:
-        view[j] = t[j % r_n][None, None]
-    flat = bank.reshape(len(bank), o, -1)
+    bank = np.zeros((r_n + run - 1, o, length), np.float32)
+    for c, (box, (ph, pw), end) in enumerate(zip(boxes, sizes, ends)):
+        br, bc = box[0].start, box[1].start
+        win = sliding_window_view(coarse[live[c]], (ph, pw))
+        rows[:, end - ph * pw:end] = np.asarray(win[r0 + br, c0 + bc], np.float32).reshape(len(corners), -1)
+        part = bank[:, :, end - ph * pw:end]
+        st = part.strides
+        # element (h, a, b, i, j) is pixel (a + i, b + j) of offset a span + b's block: every
+        # offset in one write
+        view = as_strided(part, shape=(len(bank), span, span, ph - span + 1, pw - span + 1),
+                          strides=(st[0], span * st[1] + pw * st[2], st[1] + st[2], pw * st[2], st[2]),
+                          writeable=True)
+        for j in need:
+            view[j] = t[j % r_n, c, box[0], box[1]][None, None]
     for h0 in np.unique(start):
         p, g = np.nonzero(start == h0)
         once, again = np.unique(p, return_inverse=True)  # both modes of a place may be one
-        scores = (patches[once] @ flat[h0:h0 + run].reshape(run * o, -1).T).reshape(len(once), run, o)
+        scores = (rows[once] @ bank[h0:h0 + run].reshape(run * o, -1).T).reshape(len(once), run, o)
         out[p[:, None], g[:, None] * run + np.arange(run)] = scores[again.ravel()]
     return out.reshape(len(corners), heads.shape[1], span, span)
