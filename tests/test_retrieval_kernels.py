@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.fft as sfft
 
-from bevclassic.ncc import fast_shape, masked_ncc, masked_ncc_local, rspectrum
+from bevclassic.ncc import fast_shape, masked_ncc, masked_ncc_local, masked_ncc_shifted, rspectrum
 from bevclassic.retrieval._matched import matched_filter, matched_filter_quarter
 
 
@@ -64,3 +64,93 @@ def test_masked_ncc_local_equals_fft(with_known, boxes):
     assert got.shape == ref.shape == (5, k, span, span)
     assert np.abs(ref[:, 1]).max() > 0.05  # the second group is not flat
     np.testing.assert_allclose(got, ref, atol=1e-4)
+
+
+@pytest.mark.parametrize("with_known", [False, True])
+def test_masked_ncc_shifted_equals_local(with_known):
+    # hypotheses share templates and patches (one twice on one patch), templates of two weight
+    # groups, one a small off-centre box: the shifted layout gives masked_ncc_local's scores
+    rng = np.random.default_rng(2)
+    k, s, span = 4, 18, 3
+    size = s + span - 1
+    known = (rng.random((4, size, size)) > 0.2).astype(np.float32) if with_known else None
+    patches = rng.random((4, k, size, size)).astype(np.float32)
+    if with_known:
+        patches *= known[:, None]
+    which = np.array([0, 2, 2, 1, 0, 3, 3, 1])
+    template = np.array([1, 0, 2, 1, 1, 2, 0, 0])
+    groups = np.array([0, 1, 0, 1])
+    w = (rng.random((3, 2, s, s)) > 0.3).astype(np.float32) * rng.random((3, 2, s, s)).astype(np.float32)
+    w[:, 1] = 0.0
+    w[:, 1, 2:9, 10:16] = rng.random((3, 7, 6)) > 0.3
+    vals = rng.random((3, k, s, s)).astype(np.float32) * w[:, groups]
+    ref = masked_ncc_local(patches, which, vals, w, span=span, groups=groups, known=known, template=template)
+    got = masked_ncc_shifted(patches, which, vals, w, span=span, groups=groups, known=known, template=template)
+    assert got.shape == ref.shape == (8, k, span, span)
+    assert np.abs(ref[:, 1]).max() > 0.05 and np.abs(ref[:, 0]).max() > 0.05
+    np.testing.assert_allclose(got, ref, rtol=0, atol=2e-6)
+    with pytest.raises(ValueError, match="groups"):
+        masked_ncc_shifted(patches, which, vals, w, span=span, groups=np.array([0, 1, 0, 2]), template=template)
+
+
+def test_place_kernel_option():
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import preset
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    assert PyramidRetriever.Config().place_kernel == "batched"
+    PyramidRetriever.Config(place_kernel="reference")
+    with pytest.raises(ValueError, match="place_kernel"):
+        PyramidRetriever.Config(place_kernel="fft")
+    cfg = preset("fast")
+    cfg["retriever"]["options"] = {"place_kernel": "fft"}
+    with pytest.raises(ConfigError, match="place_kernel"):
+        Localizer(cfg)
+
+
+def test_heading_modes_rows_equal_heading_modes():
+    # rows with ties, untested (-inf) headings and fewer maxima than asked for: the same modes as
+    # heading_modes row by row, bit for bit
+    from bevclassic.retrieval._common import heading_modes, yaw_grid
+    from bevclassic.retrieval.pyramid import _heading_modes_rows
+
+    rng = np.random.default_rng(3)
+    yaws = yaw_grid(36)
+    prof = rng.random((200, 36)).astype(np.float32)
+    prof[::3, rng.integers(0, 36, 30)] = -np.inf
+    prof[1::4] = np.round(prof[1::4] * 4) / 4  # ties
+    prof[2] = -np.inf
+    prof[5] = 0.5
+    for k, sep in ((2, np.radians(30.0)), (3, np.radians(10.0)), (1, 0.0)):
+        got = list(_heading_modes_rows(prof, yaws, k, sep))
+        assert got == [heading_modes(p, yaws, k, min_separation=sep) for p in prof]
+
+
+def test_local_matched_filter_runs_equal_per_heading():
+    # headings in runs of 3 consecutive indices (wrapping past the last template, a place whose two
+    # modes coincide): one product per run gives the per-heading products' scores
+    from bevclassic.retrieval.places import heading_indices, local_matched_filter
+
+    rng = np.random.default_rng(4)
+    r_n, k, s, span = 12, 3, 9, 5
+    t = rng.standard_normal((r_n, k, s, s)).astype(np.float32)
+    t[:, 1] = 0.0  # a channel the query did not observe
+    t[:, 2, :2] = t[:, 2, :, 6:] = 0.0  # a channel on a box of its own (markings near the car)
+    coarse = rng.standard_normal((k, 60, 60)).astype(np.float32)
+    corners = [(int(a), int(b)) for a, b in rng.integers(0, 60 - s - span + 2, (30, 2))]
+    prof = rng.random((30, r_n))
+    prof[0] = np.cos(np.linspace(0, 2 * np.pi, r_n, endpoint=False))  # one maximum: its mode twice
+    prof[1, -1] = 5.0  # a mode on the last heading: its run wraps
+    heads = heading_indices(prof, 2, 1)
+    assert (heads[0, :3] == heads[0, 3:]).all() and (heads[1] == 0).any() and (heads[1] == r_n - 1).any()
+    ref = local_matched_filter(t, coarse, corners, span, heads)
+    got = local_matched_filter(t, coarse, corners, span, heads, run=3)
+    brute = np.array([[[[(t[h] * coarse[:, r + a:r + a + s, c + b:c + b + s]).sum() for b in range(span)]
+                        for a in range(span)] for h in hs] for (r, c), hs in zip(corners, heads)])
+    np.testing.assert_allclose(ref, brute, atol=1e-4)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="runs"):
+        local_matched_filter(t, coarse, corners, span, heads[:, ::-1], run=3)
+    with pytest.raises(ValueError, match="run must"):
+        local_matched_filter(t, coarse, corners, span, heads, run=4)

@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -61,7 +62,7 @@ from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
 from . import places as P
-from ..ncc import combine, fast_shape, masked_ncc_local, rspectrum
+from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rspectrum
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
 from .correlation import build_candidates, default_channels
 
@@ -339,6 +340,12 @@ class PyramidRetriever:
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
         place_refine_search_m: float = option(4.0, ge=0.0)
+        #: the place search's kernels, the same scores up to the float summation order: ``"batched"``
+        #: (the rescore by :func:`~bevclassic.ncc.masked_ncc_shifted`, one product per heading over the
+        #: pairs at it; the place filter one product per run of headings) or ``"reference"`` (the
+        #: rescore by the refine's :func:`~bevclassic.ncc.masked_ncc_local`, the filter one product
+        #: per heading)
+        place_kernel: Literal["batched", "reference"] = "batched"
 
         def __post_init__(self):
             if self.place_harmonics < 0:
@@ -358,6 +365,8 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
+            if self.place_kernel not in ("batched", "reference"):
+                raise ValueError(f"place_kernel must be 'batched' or 'reference', got {self.place_kernel!r}")
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
             if self.place_headings > self.coarse_rotations:
@@ -554,7 +563,9 @@ class PyramidRetriever:
         ci, cj = np.array(pc.indices_of(chosen), int).reshape(-1, 2).T
         ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
         # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
-        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads)
+        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads,
+                                     run=1 if heads is None or cfg.place_kernel == "reference" else
+                                     2 * cfg.place_heading_spread + 1)
         best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
         off = np.arange(span) - t
         rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
@@ -570,13 +581,16 @@ class PyramidRetriever:
         # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
         # as many places that score best
         wanted = cfg.place_rescore_pairs or cfg.max_pairs
-        for p in np.argsort(-best.max(1), kind="stable")[:wanted]:
-            a, b = divmod(int(at[p]), span)
-            profile = vol[p, :, a, b]
-            if heads is not None:  # headings not tested cannot be modes
-                profile = np.full(len(yaws), -np.inf, np.float32)
-                profile[heads[p]] = vol[p, :, a, b]
-            for yaw, s in C.heading_modes(profile, yaws, cfg.headings_per_peak, min_separation=sep):
+        top = np.argsort(-best.max(1), kind="stable")[:wanted]
+        a_b = np.divmod(at[top], span)
+        profiles = vol[top, :, a_b[0], a_b[1]]
+        if heads is not None:  # headings not tested cannot be modes
+            full = np.full((len(top), len(yaws)), -np.inf, np.float32)
+            full[np.arange(len(top))[:, None], heads[top]] = profiles
+            profiles = full
+        modes = _heading_modes_rows(profiles, yaws, cfg.headings_per_peak, sep)
+        for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
+            for yaw, s in found:
                 if np.isfinite(s):
                     pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
             if cfg.place_rescore_pairs and len(pairs) >= wanted:
@@ -602,7 +616,8 @@ class PyramidRetriever:
         span = cfg.place_rescore_span_deg
         hyps = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
                                   resolution=cfg.fine_resolution, search_m=cfg.place_rescore_m, span_deg=span,
-                                  step_deg=span if span > 0 else cfg.fine_step_deg)
+                                  step_deg=span if span > 0 else cfg.fine_step_deg,
+                                  kernel="local" if cfg.place_kernel == "reference" else "shifted")
         hyps = [h for h in hyps if h is not None]
         if not hyps:
             return []
@@ -710,25 +725,32 @@ class PyramidRetriever:
     def _search_hypotheses(self, q, canvas: LocalCanvas, pos: C.Positions, centres, yaws, reaches, weights, active,
                            support, *, resolution, span_deg, step_deg):
         """:meth:`_local_search` of each centre over its own reach (``reaches``, metres), in
-        the centres' order."""
+        the centres' order. A hypothesis given twice (the place search's pairs of two places can
+        meet at one pose and heading) is searched once."""
         found = {}
+        first = {}
+        for i, key in enumerate(zip(centres, yaws, reaches)):
+            first.setdefault(key, i)
         for reach in dict.fromkeys(reaches):
-            part = [i for i, r in enumerate(reaches) if r == reach]
+            part = [i for i, r in enumerate(reaches) if r == reach and first[(centres[i], yaws[i], r)] == i]
             hyps = self._local_search(q, canvas, pos, [centres[i] for i in part], [yaws[i] for i in part], weights,
                                       active, support, resolution=resolution, search_m=reach, span_deg=span_deg,
                                       step_deg=step_deg)
             found.update(zip(part, hyps))
-        return [found[i] for i in range(len(centres))]
+        # a repeat is its own tuple: the re-rank tells hypotheses apart by identity
+        return [found[i] if first[key] == i else None if found[first[key]] is None else tuple(list(found[first[key]]))
+                for i, key in enumerate(zip(centres, yaws, reaches))]
 
     def _local_search(self, q: F.QueryPyramid, canvas: LocalCanvas, pos: C.Positions, centres, yaws, weights,
-                      active, support, *, resolution, search_m, span_deg, step_deg):
+                      active, support, *, resolution, search_m, span_deg, step_deg, kernel: str = "local"):
         """Exact masked NCC around each (position, heading) hypothesis.
 
         ``centres`` are position indices ``(i, j)`` of ``pos`` (the canvas's positions),
         ``yaws`` one heading per centre. Each is searched over +-``search_m`` and
         +-``span_deg`` in ``step_deg`` steps, with sub-pixel and sub-step peaks by parabola.
         Returns one ``(score, cell, x, y, yaw)`` per hypothesis, ``None`` where no offset
-        lies inside the window.
+        lies inside the window. ``kernel``: ``"local"`` (:func:`~bevclassic.ncc.masked_ncc_local`) or
+        ``"shifted"`` (:func:`~bevclassic.ncc.masked_ncc_shifted`, see ``place_kernel``).
         """
         t = int(math.ceil(search_m / resolution))
         nrot = int(round(span_deg / step_deg))
@@ -739,10 +761,11 @@ class PyramidRetriever:
             raise InputError(f"index was built for a {canvas.extra - 1} px local search, this retriever needs "
                              f"{t} px; rebuild it with prepare()", key="search_m")
         score = self._local_scores(q, canvas, centres, yaws, offs, weights, active, support, resolution=resolution,
-                                   t=t)
+                                   t=t, kernel=kernel)
         return self._local_peaks(score, pos, centres, yaws, offs, t, math.radians(step_deg))
 
-    def _local_scores(self, q, canvas: LocalCanvas, centres, yaws, offs, weights, active, support, *, resolution, t):
+    def _local_scores(self, q, canvas: LocalCanvas, centres, yaws, offs, weights, active, support, *, resolution, t,
+                      kernel: str = "local"):
         """Combined masked NCC of each centre at each of its headings ``yaws[p] + offs`` over
         +-``t`` pixels: (len(centres), len(offs), 2t + 1, 2t + 1) float32."""
         cfg = self.config
@@ -758,27 +781,41 @@ class PyramidRetriever:
                 r0, c0 = e + fi - t, e + fj - t
                 patches.append(canvas.channels[:, r0:r0 + size, c0:c0 + size])
                 known.append(canvas.valid[r0:r0 + size, c0:c0 + size])
-        yaws_all = [y + o for y in yaws for o in offs]
+        yaws_all = np.array([y + o for y in yaws for o in offs], float)
         patches = np.stack(patches)
         known = np.stack(known)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         # pairs of one road direction share their headings: each template is made once
-        uniq, tix = np.unique(np.asarray(yaws_all, float), return_inverse=True)
+        if kernel == "local":
+            uniq, tix = np.unique(yaws_all, return_inverse=True)
+        else:
+            # headings equal but for rounding (a mode 10 deg on, 5 deg back) are one template, and
+            # a hypothesis twice on one patch is scored once
+            _, first, tix = np.unique(np.round(yaws_all, 9), return_index=True, return_inverse=True)
+            uniq = yaws_all[first]
+        tix = tix.ravel()
         vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
         # inactive channels weigh 0 in ``combine``: their NCC is not computed (left 0)
         act = np.flatnonzero(active)
         patches, groups = patches[:, act], support[1][act]
         vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
-        ncc = np.zeros((len(which), len(active), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
         # few offsets per template: direct sums are cheaper than padded FFT correlations
         for sel, kn in ((~edge, None), (edge, known)):  # patches reaching past the map: map-masked NCC
-            if sel.any():
-                part = masked_ncc_local(patches, which[sel], vals, wts, span=span, groups=groups, known=kn,
-                                        template=tix.ravel()[sel])
-                ncc[np.ix_(np.flatnonzero(sel), act)] = part
-                score[sel] = combine(ncc[sel], weights, active)
+            if not sel.any():
+                continue
+            if kernel == "local":
+                ncc = np.zeros((int(sel.sum()), len(active), span, span), np.float32)
+                ncc[:, act] = masked_ncc_local(patches, which[sel], vals, wts, span=span, groups=groups, known=kn,
+                                               template=tix[sel])
+                score[sel] = combine(ncc, weights, active)
+            else:
+                pairs, back = np.unique(np.stack([which[sel], tix[sel]], 1), axis=0, return_inverse=True)
+                ncc = np.zeros((len(pairs), len(active), span, span), np.float32)
+                ncc[:, act] = masked_ncc_shifted(patches, pairs[:, 0], vals, wts, span=span, groups=groups, known=kn,
+                                                 template=pairs[:, 1])
+                score[sel] = combine(ncc, weights, active)[back.ravel()]
         return score.reshape(len(centres), len(offs), span, span)
 
     @staticmethod
@@ -854,6 +891,40 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
+
+
+def _heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, sep: float):
+    """:func:`~bevclassic.retrieval._common.heading_modes` of each row of ``profiles`` (M, len(yaws)),
+    the same modes in the same order (the same sort per row, the same separation test), with the
+    array work done for all rows at once; yielded row by row (a caller may stop early)."""
+    from ..geometry import wrap_angle
+
+    p = np.asarray(profiles, float)
+    is_max = (p >= np.roll(p, 1, 1)) & (p >= np.roll(p, -1, 1))
+    order = np.argsort(-p, axis=1)
+    yl = [float(y) for y in yaws]
+    wrapped = [float(wrap_angle(y)) for y in yl]
+    far: dict[tuple[int, int], bool] = {}  # separation of lattice headings i, j, as heading_modes tests it
+    for row, ranked, ism in zip(p.tolist(), order.tolist(), is_max.tolist()):
+        found: list[tuple[float, float]] = []
+        idx: list[int] = []
+        for i in ranked:
+            if not ism[i]:
+                continue
+            ok = True
+            for j in idx:
+                f = far.get((i, j))
+                if f is None:
+                    f = far[(i, j)] = abs(wrap_angle(yl[i] - wrapped[j])) >= sep
+                if not f:
+                    ok = False
+                    break
+            if ok:
+                found.append((wrapped[i], row[i]))
+                idx.append(i)
+            if len(found) == k:
+                break
+        yield found
 
 
 def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
