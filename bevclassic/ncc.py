@@ -162,8 +162,8 @@ def masked_ncc(map_spec: np.ndarray, map_sq_spec: np.ndarray, vals: np.ndarray, 
         nn = np.maximum(_corr(tw, map_valid_spec, fft_shape, out_shape), 1e-3)
         sq = _corr(tv, map_valid_spec, fft_shape, out_shape)
         qsq = _corr(template_spectrum(qq, fft_shape), map_valid_spec, fft_shape, out_shape)
-    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, min_var=min_var,
-                             map_partly_known=map_valid_spec is not None)
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var,
+                             support=None if map_valid_spec is None else w4.sum((2, 3))[..., None, None])
 
 
 def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
@@ -192,6 +192,13 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
     -------
     (R, K, span, span) float32, equal to :func:`masked_ncc` up to rounding.
     """
+    return _by_group(_masked_ncc_box, patches, which, vals, wts, span=span, groups=groups, known=known,
+                     template=template, min_var=min_var)
+
+
+def _by_group(box_kernel, patches, which, vals, wts, *, span, groups, known, template, min_var) -> np.ndarray:
+    """:func:`masked_ncc_local` or :func:`masked_ncc_shifted` (``box_kernel``) weight group by
+    weight group, each over the box its weights cover."""
     wg = wts if wts.ndim == 4 else wts[:, None]
     k_n = vals.shape[1]
     groups = np.zeros(k_n, int) if wg.shape[1] == 1 else \
@@ -200,6 +207,7 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
         # a channel outside every group would be left at 0 without a word
         raise ValueError(f"groups must give each of the {k_n} channels one of the {wg.shape[1]} weight groups, "
                          f"got {groups.tolist()}")
+    which = np.asarray(which, np.intp).ravel()
     # only the templates these hypotheses use
     used, tix = np.unique(np.arange(len(which)) if template is None else template, return_inverse=True)
     tix = tix.ravel()
@@ -212,7 +220,7 @@ def masked_ncc_local(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, w
         if len(chans) == 0 or box is None:
             continue  # no channel, or no support: flat, NCC 0
         (r0, r1), (c0, c1) = ((b.start, b.stop) for b in box)
-        out[:, chans] = _masked_ncc_box(
+        out[:, chans] = box_kernel(
             patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which,
             vals[used[:, None], chans, r0:r1, c0:c1], wg[used, g:g + 1, r0:r1, c0:c1], tix, span=span,
             known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1], min_var=min_var)
@@ -277,7 +285,8 @@ def _masked_ncc_box(patches, which, vals, wts, tix, *, span, known, min_var):
         nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
     else:
         nn, sq, qsq = np.maximum(nn.reshape(shape), 1e-3), sq.reshape(shape), qsq.reshape(shape)
-    return _ncc_from_moments(a, b, b2, nn, sq, qsq, w4[tix], min_var=min_var, map_partly_known=known is not None)
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var,
+                             support=None if known is None else w4.sum((2, 3))[tix][..., None, None])
 
 
 def masked_ncc_shifted(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
@@ -293,28 +302,8 @@ def masked_ncc_shifted(patches: np.ndarray, which: np.ndarray, vals: np.ndarray,
     hundred pairs at a few dozen headings); :func:`masked_ncc_local` stays the kernel of
     the refine and the window mode, whose scores it defines bit for bit.
     """
-    wg = wts if wts.ndim == 4 else wts[:, None]
-    k_n = vals.shape[1]
-    groups = np.zeros(k_n, int) if wg.shape[1] == 1 else \
-        np.arange(k_n) if groups is None else np.asarray(groups)
-    if groups.shape != (k_n,) or (k_n and not 0 <= groups.min() <= groups.max() < wg.shape[1]):
-        raise ValueError(f"groups must give each of the {k_n} channels one of the {wg.shape[1]} weight groups, "
-                         f"got {groups.tolist()}")
-    which = np.asarray(which, np.intp).ravel()
-    used, tix = np.unique(np.arange(len(which)) if template is None else template, return_inverse=True)
-    tix = tix.ravel()
-    out = np.zeros((len(which), k_n, span, span), np.float32)
-    for g in range(wg.shape[1]):
-        chans = np.flatnonzero(groups == g)
-        box = support_box(np.any(wg[used, g] > 0, axis=0))
-        if len(chans) == 0 or box is None:
-            continue
-        (r0, r1), (c0, c1) = ((b.start, b.stop) for b in box)
-        out[:, chans] = _masked_ncc_shifted_box(
-            patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which,
-            vals[used[:, None], chans, r0:r1, c0:c1], wg[used, g:g + 1, r0:r1, c0:c1], tix, span=span,
-            known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1], min_var=min_var)
-    return out
+    return _by_group(_masked_ncc_shifted_box, patches, which, vals, wts, span=span, groups=groups, known=known,
+                     template=template, min_var=min_var)
 
 
 def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_var):
@@ -327,11 +316,7 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
     o = span * span
     ph, pw = sh + span - 1, sw + span - 1
     length = ph * pw
-    # w q^2 as _squared_values computes it, the weight broadcast over the channels
-    qq = vals * vals
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(qq, wts, out=qq)
-    np.copyto(qq, 0.0, where=~(wts > 1e-6))
+    qq = _squared_values(vals, wts)  # the weight broadcast over the channels
     order = np.argsort(tix, kind="stable")  # hypotheses template by template
     counts = np.bincount(tix, minlength=t_n)
     starts = np.cumsum(counts) - counts
@@ -358,36 +343,36 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
     view = as_strided(slots, shape=(len(slots), span, span, sh, sw),
                       strides=(st[0], span * st[1] + st[2], st[1] + st[3], st[2], st[3]), writeable=True)
     flat = slots.reshape(len(slots), o, length)
+    # a template's hypotheses a bounded number at a time: the gathered patches stay a few MB
+    # however many pairs share one heading
+    step = max(1, 4 * _BATCH_FLOATS // (2 * k_n * length))
     for u in np.flatnonzero(counts):
-        lo, hi = starts[u], starts[u] + counts[u]
-        n = hi - lo
         view[:k_n] = vals[u][:, None, None]
         view[k_n] = wts[u, 0]
         if nq:
             view[k_n + 1:] = qq[u][:, None, None]
-        ps = of_patch[lo:hi]
-        x = sub[ps]  # (n, 2, K, L), in cache for the products that follow
-        # per channel, its values' sums: (K, n, L) x (K, L, o)
-        a[lo:hi] = _small_matmul(x[:, 0].transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
-        # the map's and its squares' sums under the weight, every channel in one product
-        bb[lo:hi] = _small_matmul(x.reshape(n * 2 * k_n, length), flat[k_n].T).reshape(n, 2, k_n, o)
-        if nq:
-            kk = _small_matmul(kn[ps], flat.reshape(-1, length).T).reshape(n, -1, o)
-            sq[lo:hi], nn[lo:hi], qsq[lo:hi] = kk[:, :k_n], kk[:, k_n:k_n + 1], kk[:, k_n + 1:]
+        for lo in range(starts[u], starts[u] + counts[u], step):
+            hi = min(lo + step, starts[u] + counts[u])
+            n = hi - lo
+            ps = of_patch[lo:hi]
+            x = sub[ps]  # (n, 2, K, L), in cache for the products that follow
+            # per channel, its values' sums: (K, n, L) x (K, L, o)
+            a[lo:hi] = _small_matmul(x[:, 0].transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
+            # the map's and its squares' sums under the weight, every channel in one product
+            bb[lo:hi] = _small_matmul(x.reshape(n * 2 * k_n, length), flat[k_n].T).reshape(n, 2, k_n, o)
+            if nq:
+                kk = _small_matmul(kn[ps], flat.reshape(-1, length).T).reshape(n, -1, o)
+                sq[lo:hi], nn[lo:hi], qsq[lo:hi] = kk[:, :k_n], kk[:, k_n:k_n + 1], kk[:, k_n + 1:]
     back = np.empty(r_n, np.intp)
     back[order] = np.arange(r_n)
     shape = (r_n, k_n, span, span)
     a, b, b2 = a[back].reshape(shape), bb[back, 0].reshape(shape), bb[back, 1].reshape(shape)
     if known is None:
         nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
-        return _ncc_from_moments(a, b, b2, nn, sq, qsq, None, min_var=min_var, map_partly_known=False)
+        return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var)
     nn = np.maximum(nn[back].reshape(shape), 1e-3)
     sq, qsq = sq[back].reshape(shape), qsq[back].reshape(shape)
-    out = _ncc_from_moments(a, b, b2, nn, sq, qsq, None, min_var=min_var, map_partly_known=False)
-    # scaled by the known share of the support, as _ncc_from_moments does with the map partly known
-    full = np.maximum(wts.sum((2, 3)), 1e-6)[tix][..., None, None]
-    out *= np.clip(nn / full, 0.0, 1.0)
-    return out
+    return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var, support=wts.sum((2, 3))[tix][..., None, None])
 
 
 def support_box(support: np.ndarray) -> tuple[slice, slice] | None:
@@ -419,17 +404,18 @@ def _template_moments(vals: np.ndarray, w4: np.ndarray, qq: np.ndarray):
     return nn, sq, qsq
 
 
-def _ncc_from_moments(a, b, b2, nn, sq, qsq, w4, *, min_var: float, map_partly_known: bool) -> np.ndarray:
+def _ncc_from_moments(a, b, b2, nn, sq, qsq, *, min_var: float, support: np.ndarray | None = None) -> np.ndarray:
     """Masked NCC from its correlated moments (Padfield): ``a`` = sum q*m, ``b`` = sum m,
     ``b2`` = sum m^2, ``nn`` = support, ``sq`` = sum q, ``qsq`` = sum q^2, all over the
-    query's weights ``w4``. Where the map is only partly known under the template, the
-    score is scaled by the known share, so little known map cannot give a high score."""
+    query's weights. ``support``: where the map is only partly known under the template, the
+    sum of the template's own weights (``nn`` is then the known part of it); the score is
+    scaled by the known share, so little known map cannot give a high score."""
     num = a - sq / nn * b
     var_m = b2 - b * b / nn
     var_q = qsq - sq * sq / nn
     out = normalise(num, var_q, var_m, nn, combine="channel", min_var=min_var)
-    if map_partly_known:
-        out *= np.clip(nn / np.maximum(w4.sum((2, 3))[..., None, None], 1e-6), 0.0, 1.0)
+    if support is not None:
+        out *= np.clip(nn / np.maximum(support, 1e-6), 0.0, 1.0)
     return out
 
 

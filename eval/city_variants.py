@@ -81,9 +81,15 @@ def run_town(path: Path, n: int, variants: dict[str, dict]) -> dict[str, list[di
             r = loc.localize(inputs, window, grid, index=views[key], history=history)
             dt = time.process_time() - t
             err = math.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) if r.ok and r.pose is not None else math.inf
-            pose = (r.pose.x, r.pose.y, r.pose.yaw) if r.ok and r.pose is not None else (math.nan,) * 3
+            pose = (r.pose.x, r.pose.y, r.pose.yaw) if r.ok and r.pose is not None else None
             rows[name].append({"id": s.id, "s": dt, "err": err, "p_2m": float(r.p_2m), "pose": pose})
     return rows
+
+
+def _moved(a, b) -> float:
+    if a is None or b is None:
+        return 0.0 if a is b else math.inf
+    return math.hypot(a[0] - b[0], a[1] - b[1])
 
 
 def summary(rows: dict[str, list[dict]]) -> list[str]:
@@ -97,14 +103,15 @@ def summary(rows: dict[str, list[dict]]) -> list[str]:
         hit = [x["err"] <= 1.0 for x in r]
         ref = [x["err"] <= 1.0 for x in rows[base]]
         med = float(np.median([x["s"] for x in r]))
-        # how far each query's pose moved against the first whole-map variant (NaN: a failure)
-        moved = [math.hypot(x["pose"][0] - y["pose"][0], x["pose"][1] - y["pose"][1]) for x, y in zip(r, rows[base])]
+        # how far each query's pose moved against the first whole-map variant: two failures have
+        # not moved, a failure against a pose has moved without bound
+        moved = [_moved(x["pose"], y["pose"]) for x, y in zip(r, rows[base])]
         same = sum(x["pose"] == y["pose"] for x, y in zip(r, rows[base]))
         ratio = np.median([x["s"] / y["s"] for x, y in zip(r, rows[base])])
         out.append(f"  {name:12s} R@1m {sum(hit)}/{len(r)}  median {1000 * med:.0f} ms  x window {med / w:.2f}  "
                    f"vs {base}: +{sum(h and not b for h, b in zip(hit, ref))} -{sum(b and not h for h, b in zip(hit, ref))}"
                    f"  time x{ratio:.2f}  poses identical {same}, moved > 1 cm {sum(m > 0.01 for m in moved)}, "
-                   f"max moved {np.nanmax(moved) if moved else 0:.3g} m")
+                   f"max moved {max(moved, default=0.0):.3g} m")
     return out
 
 

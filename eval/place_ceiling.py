@@ -61,13 +61,26 @@ def _settings(cfg, v: dict, specs) -> tuple[dict, dict]:
          "noise": cfg.place_noise, "noise_floor": cfg.place_noise_floor}
     b.update({k: v[k] for k in BUILD if k in v})
     if "weights" not in v:
-        b["weights"] = P.noise_weights(specs, b["noise"], b["noise_floor"], b["rings"], b["harmonics"],
-                                       b["marking_rings"] > 0).tolist()
+        try:
+            b["weights"] = P.noise_weights(specs, b["noise"], b["noise_floor"], b["rings"], b["harmonics"],
+                                           b["marking_rings"] > 0).tolist()
+        except ValueError as e:  # e.g. other rings than the fitted table's: say which variant
+            raise SystemExit(f"--variants {v}: {e} (give \"noise\": {{}} or a table of that shape)") from None
     del b["noise"], b["noise_floor"]
     query = {"phase_weight": cfg.place_phase_weight, "pool": cfg.place_phase_pool,
              "candidates": cfg.place_candidates, "min_coverage": cfg.place_min_coverage}
     query.update({k: v[k] for k in QUERY if k in v})
     return b, query
+
+
+def _localizer():
+    """The localizer whose place search is probed: ``fast``, the place search at any area."""
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import preset
+
+    cfg = preset("fast")
+    cfg["retriever"]["options"] = {"place_search_min_km2": 0.0}
+    return Localizer(cfg)
 
 
 def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_n: int) -> dict:
@@ -76,17 +89,14 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
 
     cv2.setNumThreads(1)
     from bevclassic.dataset import Dataset
-    from bevclassic.localizer import Localizer, load_inputs
-    from bevclassic.presets import preset
+    from bevclassic.localizer import load_inputs
     from bevclassic.retrieval import _features as F
     from bevclassic.retrieval import places as P
 
     ds = Dataset(path)
     samples = list(ds)[:n]
     full = ds.load_map(samples[0].map)
-    cfg_all = preset("fast")
-    cfg_all["retriever"]["options"] = {"place_search_min_km2": 0.0}
-    loc = Localizer(cfg_all)
+    loc = _localizer()
     r = loc.retriever
     cfg = r.config
     sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
@@ -163,11 +173,10 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", action="store_true", help="print the per-dimension noise of the first variant")
     ap.add_argument("--json", type=Path, help="also write every row here")
     a = ap.parse_args(argv)
-    from bevclassic.retrieval.pyramid import PyramidRetriever
     from bevclassic.synth import write_dataset
 
     variants = dict(_variant(v) for v in a.variants)
-    cfg = PyramidRetriever.Config()
+    cfg = _localizer().retriever.config  # the candidates run_town queries with
     cands = {k: v.get("candidates", cfg.place_candidates) for k, v in variants.items()}
     pooled = {k: {"rows": [], "bytes": 0} for k in variants}
     noise_sum = noise_cnt = noise_names = None

@@ -66,10 +66,15 @@ def test_masked_ncc_local_equals_fft(with_known, boxes):
     np.testing.assert_allclose(got, ref, atol=1e-4)
 
 
-@pytest.mark.parametrize("with_known", [False, True])
-def test_masked_ncc_shifted_equals_local(with_known):
+@pytest.mark.parametrize("with_known, chunked", [(False, False), (True, False), (True, True)])
+def test_masked_ncc_shifted_equals_local(with_known, chunked, monkeypatch):
     # hypotheses share templates and patches (one twice on one patch), templates of two weight
-    # groups, one a small off-centre box: the shifted layout gives masked_ncc_local's scores
+    # groups, one a small off-centre box: the shifted layout gives masked_ncc_local's scores,
+    # also when a template's hypotheses are taken a few at a time (the memory bound)
+    import bevclassic.ncc as ncc
+
+    if chunked:
+        monkeypatch.setattr(ncc, "_BATCH_FLOATS", 400)  # 1-2 hypotheses per product
     rng = np.random.default_rng(2)
     k, s, span = 4, 18, 3
     size = s + span - 1
