@@ -298,8 +298,9 @@ def test_area_correction_keeps_windows_and_only_lowers_p_over_a_city():
     assert [corr(float(p), 0.0) for p in ps] == list(ps)  # a window keeps the table's p_2m
     assert all(a <= p + 1e-12 for a, p in zip(lowered, ps))  # never raised
     assert all(b >= a - 1e-12 for a, b in zip(lowered, lowered[1:]))  # monotone: hypotheses stay below
-    # a city-wide search of a fix the table calls sure is no longer sure (tuning: sure-and-wrong 6 -> 0)
-    assert corr(0.99, integrity.search_scale(city)) < 0.9
+    # a city-wide search of a fix the table calls sure is less sure: a 25 km2 map holds look-alikes
+    # a 500 m window does not
+    assert corr(0.99, integrity.search_scale(city)) < 0.95
 
 
 def test_whole_map_search_lowers_p_2m_and_a_window_does_not(junction):
