@@ -42,9 +42,13 @@ def supports_map_index(retriever) -> bool:
 
 
 def retriever_identity(retriever) -> dict:
-    """Name and complete configuration of a retriever (defaults included), for the key."""
+    """Name and configuration of a retriever (defaults included), for the key: its
+    ``index_config()`` where it says which options its index depends on, else all of them."""
     cfg = getattr(retriever, "config", None)
-    conf = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else repr(cfg)
+    if hasattr(retriever, "index_config"):
+        conf = retriever.index_config()
+    else:
+        conf = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else repr(cfg)
     return {"class": f"{type(retriever).__module__}.{type(retriever).__qualname__}", "config": conf}
 
 

@@ -116,7 +116,7 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
         pi, bt = built[key]
         nbytes = sum(a.nbytes for a in pi.arrays().values())
         out[name] = {"rows": [], "bytes": nbytes, "build_s": bt, "noise": None, "count": None,
-                     "names": [r.specs[c].name for c in pi.channels], "scale": pi.dim_scale(r.specs)}
+                     "names": [r.specs[c].name for c in pi.channels], "scale": pi.scale}
     names = list(variants)
     for qi, s in enumerate(samples):
         inputs, _ = load_inputs(ds, s)
@@ -140,7 +140,7 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
             # noise: the query's z-scored magnitudes against the place nearest the truth's, per
             # dimension, in units of the places' spread (1 after z-scoring)
             at = int(np.argmin(np.hypot(*(pi.xy - [s.pose.x, s.pose.y]).T)))
-            sc2 = pi.dim_scale(r.specs) ** 2
+            sc2 = pi.scale ** 2
             d = np.where(sc2 > 0, (qd.mag - pi.desc[at]) ** 2 / np.maximum(sc2, 1e-12), 0.0)
             d[:, qd.rings:] = 0
             cnt = np.zeros_like(d)

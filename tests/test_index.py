@@ -153,3 +153,34 @@ def test_stale_or_corrupt_cache_is_detected(tmp_path, town, built, monkeypatch):
     changed = MI.MapIndexStore(tmp_path / "cache")
     changed.get(Dataset(ds.root), "maps/town.png", r)
     assert changed.last == "built"
+
+
+def test_query_options_leave_the_map_index_and_its_key_alone(tmp_path, town, built):
+    # every query-only option changed at once: the index is the same array for array, its key
+    # is the same, so a city's index is not rebuilt when a search setting changes
+    changed = {"coarse_rotations": 72, "fine_span_deg": 10.0, "fine_step_deg": 5.0, "coarse_subpixel": True,
+               "peaks": 5, "nms_radius_m": 20.0, "headings_per_peak": 1, "heading_separation_deg": 45.0,
+               "max_pairs": 10, "fine_min_coarse_ratio": 0.5, "final_places": 2, "final_span_deg": 4.0,
+               "final_step_deg": 2.0, "final_separation_m": 12.0, "final_skip_margin": 0.3,
+               "final_places_confident": 0, "supersample": 2, "marking_margin_m": 2.0, "min_valid_fraction": 0.1,
+               "min_channel_area_m2": 5.0, "max_candidates": 5, "place_search_min_km2": 0.0,
+               "place_candidates": 100, "place_separation_m": 16.0, "place_search_m": 4.0,
+               "place_phase_weight": 0.0, "place_phase_pool": 1000, "place_headings": 1,
+               "place_heading_spread": 0, "place_min_coverage": 0.3, "place_rescore_pairs": 50,
+               "place_rescore_m": 1.0, "place_rescore_span_deg": 2.5, "place_refine_search_m": 2.0,
+               "place_kernel": "reference"}
+    assert set(changed) == PyramidRetriever.QUERY_OPTIONS  # a new query option needs a value here
+    r, mi = built
+    other = PyramidRetriever(PyramidRetriever.Config(**changed))
+    mo = other.prepare_map(town)
+    assert mo.meta() == mi.meta()
+    for name, a in mi.arrays().items():
+        np.testing.assert_array_equal(mo.arrays()[name], a, err_msg=name)
+    png = tmp_path / "m.png"
+    png.write_bytes(b"map")
+    assert MI.index_key(png, ["a"], other) == MI.index_key(png, ["a"], r)
+    # an option the index is built from changes the key
+    for opts in ({"place_stride_m": 16.0}, {"place_noise": {}}, {"place_marking_rings": 0}, {"fine_search_m": 6.0},
+                 {"channels": {"drivable_area": 1.0}}):
+        assert MI.index_key(png, ["a"], PyramidRetriever(PyramidRetriever.Config(**opts))) != \
+            MI.index_key(png, ["a"], r), opts

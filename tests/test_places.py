@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from bevclassic.geometry import EgoFrame, Pose2D
 from bevclassic.grid import SearchGrid
@@ -138,7 +139,7 @@ def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
         errs.append(min(abs(math.remainder(yaws[m] - pose.yaw, 2 * np.pi)) for m in modes))
     # of the ~290 blocks of the town (a random ranking puts the truth's ~145th), the truth's
     # block is the best for most poses and among the best 8 for all (the search's shortlist:
-    # magnitudes, then phases; unweighted and without the markings the worst pose ranks 14th)
+    # magnitudes, then phases)
     assert blocks > 250 and sum(k == 0 for k in ranks) >= 5 and max(ranks) < 8, ranks
     assert max(errs) < math.radians(10), np.degrees(errs)
 
@@ -255,11 +256,10 @@ def test_place_index_arrays_round_trip_and_the_weights_scale_the_descriptor():
     back = P.PlaceIndex.from_arrays(mi.places.arrays())
     for name, a in mi.places.arrays().items():
         np.testing.assert_array_equal(back.arrays()[name], a)
-    np.testing.assert_array_equal(back.dim_scale(r.specs), mi.places.scale)
-    # without the scale (an index of the old format) each channel's weight is the factor
-    old = P.PlaceIndex(back.xy, back.desc, back.mean, back.std, back.channels, back.coef)
-    w = np.sqrt([r.specs[c].weight for c in back.channels])
-    np.testing.assert_allclose(old.dim_scale(r.specs), np.broadcast_to(w[:, None, None], back.mean.shape), rtol=1e-6)
+    # an index without its phases or its scale is refused, not searched another way
+    for name in ("places_coef", "places_scale"):
+        with pytest.raises(KeyError, match=name):
+            P.PlaceIndex.from_arrays({k: v for k, v in mi.places.arrays().items() if k != name})
     # the noise weights multiply the unweighted descriptor's squared distances, dimension by dimension
     _, plain = _town_places(town, place_noise={})
     wts = P.noise_weights(r.specs, r.config.place_noise, r.config.place_noise_floor, 5, 2, True)
@@ -286,12 +286,16 @@ def test_bad_place_descriptor_options_raise():
     with pytest.raises(ConfigError, match="place_noise_floor"):
         from_mapping(PyramidRetriever.Config, {"place_noise_floor": 0.0})
     # the fitted noise is for 5 rings x harmonics 0-2: other shapes must say so, {} turns it off
-    with pytest.raises(ValueError, match="needs 4 rings"):
+    with pytest.raises(ValueError, match="needs place_rings = 4 rings"):
         PyramidRetriever.Config(place_rings=4)
     PyramidRetriever.Config(place_rings=4, place_noise={})
     for bad in ({"walkway": [[0.1, 0.2]] * 5}, {"walkway": [[0.1, -0.2, 0.3]] * 5}, {"walkway": "x"}):
-        with pytest.raises(ValueError, match="place noise of 'walkway'"):
+        with pytest.raises(ValueError, match=r"place_noise\['walkway'\]"):
             PyramidRetriever.Config(place_noise=bad)
+    # a name that is no channel (misspelt, renamed) must not silently keep weight 1
+    with pytest.raises(ConfigError, match=r"place_noise names no channel \['walkways'\]"):
+        PyramidRetriever(PyramidRetriever.Config(place_noise={"walkways": [[0.1, 0.2, 0.3]] * 5}))
+    PyramidRetriever(PyramidRetriever.Config(place_noise={"walkway": [[0.1, 0.2, 0.3]] * 5}))
     town = toy_town(seed=3, size_m=200.0)
     r = PyramidRetriever()
     canvas = F.map_canvas(town, town.frame.bounds, r.specs, resolution=4.0, pad=13, edge_sigma_m=3.0)
@@ -302,13 +306,3 @@ def test_bad_place_descriptor_options_raise():
         P.build_places(canvas, r.specs, weights=np.ones((3, 5, 3)), **kw)
     with pytest.raises(ValueError, match=">= 0"):
         P.build_places(canvas, r.specs, weights=-np.ones(3), **kw)
-
-
-def test_place_descriptor_options_are_part_of_the_map_index_key(tmp_path):
-    from bevclassic import mapindex as MI
-
-    png = tmp_path / "m.png"
-    png.write_bytes(b"map")
-    keys = {MI.index_key(png, ["a"], PyramidRetriever(PyramidRetriever.Config(**o)))
-            for o in ({}, {"place_marking_rings": 0}, {"place_noise": {}}, {"place_noise_floor": 0.3})}
-    assert len(keys) == 4

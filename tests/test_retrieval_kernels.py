@@ -159,3 +159,35 @@ def test_local_matched_filter_runs_equal_per_heading():
         local_matched_filter(t, coarse, corners, span, heads[:, ::-1], run=3)
     with pytest.raises(ValueError, match="run must"):
         local_matched_filter(t, coarse, corners, span, heads, run=4)
+
+
+def test_a_hypothesis_given_twice_is_searched_once(monkeypatch):
+    # the place search's pairs of two places can meet at one pose and heading: each distinct
+    # (centre, heading, reach) is searched once, and every position gets its own result
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    r = PyramidRetriever()
+    calls = []
+
+    def fake(q, canvas, pos, centres, yaws, *a, search_m, **kw):
+        calls.append([(c, y, search_m) for c, y in zip(centres, yaws)])
+        return [None if c == (9, 9) else (float(c[0] + y), c, float(c[0]), float(c[1]), y) for c, y in zip(centres, yaws)]
+
+    monkeypatch.setattr(r, "_local_search", fake)
+    centres = [(1, 2), (3, 4), (1, 2), (9, 9), (1, 2), (9, 9)]
+    yaws = [0.5, 0.5, 0.5, 0.1, 0.7, 0.1]
+    reaches = [4.0, 4.0, 4.0, 4.0, 4.0, 2.0]
+    got = r._search_hypotheses(None, None, None, centres, yaws, reaches, None, None, None,
+                               resolution=2.0, span_deg=5.0, step_deg=2.5)
+    searched = [h for part in calls for h in part]
+    assert sorted(searched) == sorted(set(zip(centres, yaws, reaches)))  # each once
+    assert got == [(1.5, (1, 2), 1.0, 2.0, 0.5), (3.5, (3, 4), 3.0, 4.0, 0.5), (1.5, (1, 2), 1.0, 2.0, 0.5), None,
+                   (1.7, (1, 2), 1.0, 2.0, 0.7), None]
+
+
+def test_place_harmonics_zero_needs_no_headings_from_phases():
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    with pytest.raises(ValueError, match="place_harmonics 0"):
+        PyramidRetriever.Config(place_harmonics=0, place_noise={})
+    PyramidRetriever.Config(place_harmonics=0, place_noise={}, place_headings=0, place_phase_weight=0.0)

@@ -57,9 +57,9 @@ class PlaceIndex:
     channels : (C,) int, the retriever channels described
     coef : (N, C, R, H) complex64 or None, the harmonics 1..H themselves (their phases give
         the heading), divided by the ``std`` of their magnitudes and scaled like ``desc``
-    scale : (C, R, H+1) float32 or None, the factor each z-scored dimension was multiplied by
-        (the square root of its weight; 0: a dimension not described, e.g. a marking channel's
-        outer rings); None: the square root of each channel's weight
+    scale : (C, R, H+1) float32, the factor each z-scored dimension was multiplied by (the
+        square root of its weight; 0: a dimension not described, e.g. a marking channel's outer
+        rings); a query is described with it (None only in hand-made indexes never queried so)
     """
 
     xy: np.ndarray
@@ -150,26 +150,18 @@ class PlaceIndex:
         return self._cache[key]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {"places_xy": self.xy, "places_desc": self.desc, "places_mean": self.mean,
-               "places_std": self.std, "places_channels": self.channels}
-        if self.coef is not None:
-            out["places_coef"] = self.coef
-        return out if self.scale is None else {**out, "places_scale": self.scale}
+        if self.coef is None or self.scale is None:
+            raise ValueError("a place index is saved with its phases (coef) and its dimensions' scale")
+        return {"places_xy": self.xy, "places_desc": self.desc, "places_mean": self.mean,
+                "places_std": self.std, "places_channels": self.channels, "places_coef": self.coef,
+                "places_scale": self.scale}
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "PlaceIndex":
-        scale = a.get("places_scale")
+        # every array is required: without the phases the search would silently test every
+        # heading, without the scale a query would be described unlike the places
         return cls(a["places_xy"], a["places_desc"], a["places_mean"], a["places_std"],
-                   np.asarray(a["places_channels"]), a.get("places_coef"),
-                   None if scale is None else np.asarray(scale, np.float32))
-
-    def dim_scale(self, specs) -> np.ndarray:
-        """(C, R, H+1) the factor of each z-scored dimension (:attr:`scale`, or the square root of
-        each described channel's weight in ``specs``)."""
-        if self.scale is not None:
-            return self.scale
-        w = np.sqrt(np.array([specs[c].weight for c in self.channels], np.float32))[:, None, None]
-        return np.broadcast_to(w, self.mean.shape).astype(np.float32)
+                   np.asarray(a["places_channels"]), a["places_coef"], np.asarray(a["places_scale"], np.float32))
 
 
 def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarray:
@@ -179,14 +171,15 @@ def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarr
     return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
 
 
-#: the noise of each place descriptor dimension, per channel: per ring (None: not fitted) the mean
-#: squared difference of harmonics 0..2's z-scored magnitudes between a query and the place
-#: nearest its truth, in units of the map's own spread (1), for 5 rings of a 50 m disc on the
-#: 8 m lattice; marking channels over their inner 2 rings. Fitted by ``eval/place_ceiling.py
-#: --noise`` on the noisy synthetic tuning towns (seeds 8, 9, 20, 21; 160 queries). The inner
-#: ring's harmonics 1-2 are noisier than the map's spread (the 10 m ring turns over within the
-#: up to 5.7 m between the truth and its nearest place): with the distance weighted by the inverse
-#: noise they no longer outvote the outer rings.
+#: the noise of each place descriptor dimension, per channel: per ring (None: not fitted, weight 1,
+#: i.e. a noise as large as the map's own spread) the mean squared difference of harmonics 0..2's
+#: z-scored magnitudes between a query and the place nearest its truth, in units of the map's own
+#: spread (1). Valid for the settings it was measured at: 5 rings of a 50 m disc on the 8 m
+#: lattice of the 4 m coarse level (edge sigma 3 m), marking channels over their inner 2 rings.
+#: Measured by ``eval/place_ceiling.py --noise`` on synthetic noisy queries (city_scale_notes.md,
+#: "Session 9, recall4"); the inner ring's harmonics 1-2 are noisier than the map's spread (the
+#: 10 m ring turns over within the up to 5.7 m between the truth and its nearest place), so the
+#: inverse-noise weights keep them from outvoting the outer rings.
 PLACE_NOISE: dict[str, tuple] = {
     "drivable_area": ((0.22, 1.37, 3.86), (0.08, 0.19, 0.34), (0.11, 0.12, 0.26), (0.11, 0.17, 0.23),
                       (0.22, 0.30, 0.52)),
@@ -210,26 +203,35 @@ def check_noise(noise, rings: int, harmonics: int) -> None:
     """Raise ValueError unless every entry of ``noise`` (channel -> per ring None or
     ``harmonics + 1`` numbers >= 0) has ``rings`` rings."""
     if not isinstance(noise, dict):
-        raise ValueError(f"place noise must be a mapping of channel -> rings, got {noise!r}")
+        raise ValueError(f"place_noise must be a mapping of channel -> rings, got {noise!r}")
     for name, per_ring in noise.items():
         if not isinstance(per_ring, (list, tuple)) or len(per_ring) != rings:
-            raise ValueError(f"place noise of {name!r} needs {rings} rings (None or {harmonics + 1} numbers each), "
-                             f"got {per_ring!r}; {{}} turns the noise weighting off")
+            raise ValueError(f"place_noise[{name!r}] needs place_rings = {rings} rings (None or place_harmonics + 1 = "
+                             f"{harmonics + 1} numbers each), got {per_ring!r}; give a table of that shape, or "
+                             "place_noise={} to turn the noise weighting off")
         for r in per_ring:
             if r is None:
                 continue
             v = np.asarray(r, float) if isinstance(r, (list, tuple)) else None
             if v is None or v.shape != (harmonics + 1,) or not (np.isfinite(v).all() and (v >= 0).all()):
-                raise ValueError(f"place noise of {name!r}: each ring needs {harmonics + 1} numbers >= 0 or None, "
-                                 f"got {r!r}")
+                raise ValueError(f"place_noise[{name!r}]: each ring needs place_harmonics + 1 = {harmonics + 1} "
+                                 f"numbers >= 0 or None, got {r!r}")
 
 
 def noise_weights(specs, noise, floor: float, rings: int, harmonics: int, markings: bool) -> np.ndarray:
     """(described channels, rings, harmonics + 1) weights ``(1 + floor) / (noise + floor)`` of each
-    dimension's squared distance (1: a channel or ring without a fitted noise)."""
+    dimension's squared distance (1: a channel or ring without a fitted noise). ``noise`` is the
+    whole table: a channel it does not name gets weight 1; a name that is no channel raises,
+    unless the table is :data:`PLACE_NOISE` (it names the default channels, of which a
+    retriever may use a few)."""
     check_noise(noise, rings, harmonics)
     if not floor > 0:
-        raise ValueError(f"noise floor must be positive, got {floor}")
+        raise ValueError(f"place_noise_floor must be positive, got {floor}")
+    names = [s.name for s in specs]
+    unknown = sorted(set(noise) - set(names))
+    if unknown and noise != default_place_noise():
+        # a misspelt or renamed channel would otherwise keep weight 1 without a word
+        raise ValueError(f"place_noise names no channel {unknown} (channels: {', '.join(names)})")
     chans = place_channels(specs, markings)
     w = np.ones((len(chans), rings, harmonics + 1))
     for a, c in enumerate(chans):
@@ -303,8 +305,6 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
     xy = np.stack(np.meshgrid(bx0 + jj * res, by1 - ii * res, indexing="xy"), -1).reshape(-1, 2)
     mean = desc.mean(0)
     std = np.maximum(desc.std(0), 1e-3)
-    # (float32 square roots as before the per-dimension scale: with unit weights
-    # the descriptors are those of the index without it, bit for bit)
     scale = np.sqrt(np.array([specs[c].weight for c in chans], np.float32))[:, None, None] * np.sqrt(dw).astype(np.float32)
     scale = scale * ~(marking[:, None, None] & (np.arange(rings) >= marking_rings)[None, :, None])
     z = ((desc - mean) / std * scale).astype(np.float32)
@@ -340,7 +340,9 @@ def query_descriptor(q: F.QueryPyramid, places: PlaceIndex, specs, *, radius_m: 
     ok = cover >= min_coverage
     n_ok = int(np.argmin(ok)) if not ok.all() else rings
     a = coef[places.channels]
-    w = places.dim_scale(specs)
+    if places.scale is None:
+        raise ValueError("this place index has no dimension scale: build it with build_places")
+    w = places.scale
     mag = ((np.abs(a) - places.mean) / places.std * w).astype(np.float32)
     c = (a[..., 1:] / places.std[..., 1:] * w[..., 1:]).astype(np.complex64)
     c[:, n_ok:] = 0

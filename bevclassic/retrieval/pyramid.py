@@ -45,6 +45,7 @@ finalists' median change, again kept below the lowest finalist.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,7 +54,7 @@ from typing import Literal
 import numpy as np
 
 from ..config import option
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..geometry import MapFrame
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
@@ -350,6 +351,9 @@ class PyramidRetriever:
         def __post_init__(self):
             if self.place_harmonics < 0:
                 raise ValueError("place_harmonics must be >= 0")
+            if self.place_harmonics == 0 and (self.place_headings > 0 or self.place_phase_weight > 0):
+                # the headings and the phase re-rank come from harmonics 1..place_harmonics
+                raise ValueError("place_harmonics 0 needs place_headings 0 and place_phase_weight 0")
             if self.place_marking_rings > self.place_rings:
                 raise ValueError(f"place_marking_rings must not exceed place_rings ({self.place_rings})")
             P.check_noise(self.place_noise, self.place_rings, self.place_harmonics)
@@ -388,10 +392,33 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     map_index_class = PyramidMapIndex
+    #: options only a query reads: a map index (:meth:`prepare_map`) is the same under any of their
+    #: values, so they stay out of its cache key and changing one does not rebuild a city's index
+    #: (tested: the index's arrays are equal with every one of them changed). Any other option,
+    #: including one added later, is part of the key
+    QUERY_OPTIONS = frozenset({
+        "coarse_rotations", "fine_span_deg", "fine_step_deg", "coarse_subpixel", "peaks", "nms_radius_m",
+        "headings_per_peak", "heading_separation_deg", "max_pairs", "fine_min_coarse_ratio", "final_places",
+        "final_span_deg", "final_step_deg", "final_separation_m", "final_skip_margin", "final_places_confident",
+        "supersample", "marking_margin_m", "min_valid_fraction", "min_channel_area_m2", "max_candidates",
+        "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
+        "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
+        "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_kernel"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
         self.specs = F.parse_channels(self.config.channels, where="retriever[pyramid].channels")
+        cfg = self.config
+        try:  # the noise table against the channels (the config alone does not know their names)
+            P.noise_weights(self.specs, cfg.place_noise, cfg.place_noise_floor, cfg.place_rings, cfg.place_harmonics,
+                            cfg.place_marking_rings > 0)
+        except ValueError as e:
+            raise ConfigError(f"retriever[pyramid].{e}") from None
+
+    def index_config(self) -> dict:
+        """The options :meth:`prepare_map` reads (every option but :attr:`QUERY_OPTIONS`): the map
+        index's cache key."""
+        return {k: v for k, v in dataclasses.asdict(self.config).items() if k not in self.QUERY_OPTIONS}
 
     # -- index ---------------------------------------------------------------------------
     def prepare(self, window: MapRaster, grid: SearchGrid) -> PyramidIndex:
@@ -692,11 +719,13 @@ class PyramidRetriever:
         (those of the refined hypotheses) are returned as they are.
         """
         cfg = self.config
-        finalists = []
-        for h in sorted(fine, key=lambda h: -h[0]):
+        finalists, picked = [], []  # the finalists and their positions in ``fine``
+        for k in sorted(range(len(fine)), key=lambda k: -fine[k][0]):
+            h = fine[k]
             if all(math.hypot(h[2] - g[2], h[3] - g[3]) >= cfg.final_separation_m
                    or abs(math.remainder(h[4] - g[4], 2 * math.pi)) >= sep for g in finalists):
                 finalists.append(h)
+                picked.append(k)
             if len(finalists) == places:
                 break
         if qz is None:  # the final level's channels, when their softening differs from the fine level's
@@ -708,14 +737,15 @@ class PyramidRetriever:
                                         [cfg.final_search_m] * len(centres), weights, active, support,
                                         resolution=cfg.final_resolution, span_deg=cfg.final_span_deg,
                                         step_deg=cfg.final_step_deg)
-        kept = [(h, a) for h, a in zip(finalists, again) if a is not None]
+        kept = [(k, fine[k], a) for k, a in zip(picked, again) if a is not None]
         if not kept:
             return cells, entries, []
-        finals = [a for _, a in kept]
-        shift = float(np.median([h[0] - a[0] for h, a in kept]))
+        finals = [a for _, _, a in kept]
+        shift = float(np.median([h[0] - a[0] for _, h, a in kept]))
         floor = min(f[0] for f in finals) - 1e-6
-        chosen = {id(h) for h, _ in kept}
-        moved = [min(h[0] - shift, floor) if id(h) not in chosen else None for h in fine]
+        # by position, not identity: a hypothesis refined twice is two equal entries, one a finalist
+        chosen = {k for k, _, _ in kept}
+        moved = [min(h[0] - shift, floor) if k not in chosen else None for k, h in enumerate(fine)]
         hyps = [(m,) + tuple(h[1:]) for h, m in zip(fine, moved) if m is not None] + finals
         # cells never refined keep the coarse-to-fine mapping, moved by the same shift
         cells_f, entries = self._cells(hyps, coarse_cells, sep, coarse_scale=False,
@@ -737,9 +767,7 @@ class PyramidRetriever:
                                       active, support, resolution=resolution, search_m=reach, span_deg=span_deg,
                                       step_deg=step_deg)
             found.update(zip(part, hyps))
-        # a repeat is its own tuple: the re-rank tells hypotheses apart by identity
-        return [found[i] if first[key] == i else None if found[first[key]] is None else tuple(list(found[first[key]]))
-                for i, key in enumerate(zip(centres, yaws, reaches))]
+        return [found[first[key]] for key in zip(centres, yaws, reaches)]
 
     def _local_search(self, q: F.QueryPyramid, canvas: LocalCanvas, pos: C.Positions, centres, yaws, weights,
                       active, support, *, resolution, search_m, span_deg, step_deg, kernel: str = "local"):
