@@ -1,0 +1,196 @@
+"""Where a whole-map place search loses the truth's pair: shortlist, coarse pairs, rescore, refine.
+
+For each tuning town (``write_dataset`` noisy, its seed and side) every query is localized on
+the whole map in place mode (``place_search_min_km2`` 0, retriever options ``--options`` on top
+of ``fast``) with the place search's steps recorded, and prints per query:
+
+- ``desc``: the shortlist rank (``PlaceIndex.best``) of the first place within ``--near-m`` of
+  the truth (inf: not in the ``place_candidates``),
+- ``coarse``: the rank, among the shortlisted places ordered by their best 4 m score, of the
+  first place whose best offset is within ``--pair-m`` of the truth; ``cut``: how many places
+  the pair loop took (the rest are never rescored),
+- ``sent``: the coarse rank of the truth's pair (within ``--pair-m`` and ``--pair-deg``) among
+  the pairs sent to the 2 m rescore (inf: not sent),
+- ``resc``: its rank after the rescore (``max_pairs`` best are refined),
+- the final error and, from ``--ref`` (a ``city_variants.py --json`` file), the window's.
+
+and a table of where the queries the window finds and the place search misses were lost.
+Session 9 (city_scale_notes.md, "Session 9, rank5"), tuning seeds only::
+
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/place_pairs_probe.py --work /tmp/recall4 \\
+        --towns 8:5000:40 9:5000:40 20:5000:40 21:3000:40 22:2000:40 --ref /tmp/recall4/e2e2.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _angle(a, b) -> float:
+    return abs(math.degrees(math.remainder(a - b, 2 * math.pi)))
+
+
+def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pair_deg: float) -> list[dict]:
+    import cv2
+
+    cv2.setNumThreads(1)
+    from bench_city import whole_map_grid
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer, load_inputs
+    from bevclassic.presets import preset
+    from bevclassic.retrieval import places as P
+    from bevclassic.retrieval import pyramid as PY
+
+    ds = Dataset(path)
+    samples = list(ds)[:n]
+    full = ds.load_map(samples[0].map)
+    cfg = preset("fast")
+    cfg["retriever"]["options"] = {"place_search_min_km2": 0.0, **options}
+    loc = Localizer(cfg)
+    rc = loc.retriever.config
+    index = loc.retriever.prepare_map(full)
+    grid = whole_map_grid(full.frame.bounds)
+    view = loc.retriever.view(index, grid)
+    rec: dict = {}
+    lmf, best, rescore = P.local_matched_filter, P.PlaceIndex.best, PY.PyramidRetriever._rescore_pairs
+
+    def lmf_rec(templates, coarse, corners, span, headings=None, run=1):
+        vol = lmf(templates, coarse, corners, span, headings, run=run)
+        rec.update(corners=np.asarray(corners).reshape(-1, 2), span=span, best=vol.max(1).reshape(len(vol), -1))
+        return vol
+
+    def best_rec(self, q, k, block_m, **kw):
+        out = best(self, q, k, block_m, **{**kw, "with_distances": True})
+        # the shortlist's own distances (magnitudes plus the phase term), for --json
+        rec.update(shortlist=out[0], xy=self.xy[out[0]], dd=out[1])
+        return out if kw.get("with_distances") else out[0]
+
+    def rescore_rec(self, qf, index, pc, pairs, *a, **kw):
+        out = rescore(self, qf, index, pc, pairs, *a, **kw)
+        rec.update(pc=pc, sent=list(pairs), rescored=list(out))
+        return out
+
+    P.local_matched_filter, P.PlaceIndex.best, PY.PyramidRetriever._rescore_pairs = lmf_rec, best_rec, rescore_rec
+    rows = []
+    try:
+        for s in samples:
+            rec.clear()
+            inputs, history = load_inputs(ds, s)
+            t = time.process_time()
+            r = loc.localize(inputs, full, grid, index=view, history=history)
+            dt = time.process_time() - t
+            err = math.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) if r.ok and r.pose is not None else math.inf
+            row = {"id": s.id, "err": err, "s": dt, "p_2m": float(r.p_2m), "desc": math.inf, "coarse": math.inf,
+                   "cut": 0, "sent": math.inf, "resc": math.inf, "n_sent": 0}
+            truth = np.array([s.pose.x, s.pose.y])
+            if "xy" in rec:
+                near = np.flatnonzero(np.hypot(*(rec["xy"] - truth).T) <= near_m)
+                row["desc"] = int(near[0]) if len(near) else math.inf
+            if "best" in rec and "pc" in rec:
+                pc, span = rec["pc"], rec["span"]
+                t_ = (span - 1) // 2
+                b = rec["best"]
+                at = b.argmax(1)
+                i = rec["corners"][:, 0] + at // span
+                j = rec["corners"][:, 1] + at % span
+                wxy = np.asarray(pc.world(i, j), float).reshape(-1, 2) if len(i) else np.zeros((0, 2))
+                order = np.argsort(-b.max(1), kind="stable")
+                hit = np.hypot(*(wxy[order] - truth).T) <= pair_m
+                row["coarse"] = int(np.flatnonzero(hit)[0]) if hit.any() else math.inf
+                row["coarse_desc"] = int(order[np.flatnonzero(hit)[0]]) if hit.any() else math.inf
+                # per shortlisted place (descriptor order): its best 4 m score, its descriptor
+                # score and whether its best offset is within --pair-m of the truth
+                row["place_best"] = b.max(1).tolist()
+                row["place_dd"] = np.asarray(rec["dd"], float).tolist()
+                row["place_hit"] = (np.hypot(*(wxy - truth).T) <= pair_m).astype(int).tolist()
+                sent = sorted(rec["sent"], key=lambda p: -p[0])
+                row["n_sent"] = len(sent)
+                # places the pair loop took: those whose best offset made a sent pair
+                keys = {(int(p[1]), int(p[2])) for p in sent}
+                row["cut"] = sum((int(a), int(c)) in keys for a, c in zip(i, j))
+                for k, p in enumerate(sent):
+                    x, y = np.asarray(pc.world([p[1]], [p[2]]), float).reshape(2)
+                    if math.hypot(x - truth[0], y - truth[1]) <= pair_m and _angle(p[3], s.pose.yaw) <= pair_deg:
+                        row["sent"] = k
+                        break
+                res = sorted(rec["rescored"], key=lambda p: -p[0])
+                for k, p in enumerate(res):
+                    x, y = np.asarray(pc.world([p[1]], [p[2]]), float).reshape(2)
+                    if math.hypot(x - truth[0], y - truth[1]) <= pair_m and _angle(p[3], s.pose.yaw) <= pair_deg:
+                        row["resc"] = k
+                        break
+            rows.append(row)
+    finally:
+        P.local_matched_filter, P.PlaceIndex.best, PY.PyramidRetriever._rescore_pairs = lmf, best, rescore
+    return rows
+
+
+def stage(r: dict, candidates: int, max_pairs: int) -> str:
+    if r["err"] <= 1.0:
+        return "found"
+    if r["desc"] >= candidates:
+        return "shortlist"
+    if r["sent"] == math.inf:
+        return "not sent"
+    if r["resc"] >= max_pairs:
+        return "rescore rank"
+    return "refine/rerank"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, required=True, help="town datasets (reused; made when missing)")
+    ap.add_argument("--towns", nargs="+", required=True, help="SEED:SIDE_M:QUERIES, tuning seeds < 100")
+    ap.add_argument("--options", default="{}", help="JSON retriever options")
+    ap.add_argument("--ref", type=Path, help="city_variants.py --json output with a 'window' variant")
+    ap.add_argument("--near-m", type=float, default=12.0)
+    ap.add_argument("--pair-m", type=float, default=6.0)
+    ap.add_argument("--pair-deg", type=float, default=15.0)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+    from bevclassic.synth import write_dataset
+
+    options = json.loads(a.options)
+    cfg = PyramidRetriever.Config(**{k: v for k, v in options.items()})
+    ref = json.loads(a.ref.read_text()) if a.ref else {}
+    everything, lost = {}, {}
+    for spec in a.towns:
+        seed, side, n = (int(v) for v in spec.split(":"))
+        if seed >= 100:
+            raise SystemExit(f"--towns {spec}: seed {seed} is a reporting seed; tuning uses seeds < 100")
+        d = a.work / f"s{seed}"
+        if not (d / "samples.jsonl").is_file() or sum(1 for _ in open(d / "samples.jsonl")) < n:
+            write_dataset(d, seed=seed, samples=n, level="noisy", town_size_m=float(side), overwrite=True)
+        rows = run_town(d, n, options, a.near_m, a.pair_m, a.pair_deg)
+        win = {x["id"]: x["err"] for x in ref.get(spec, {}).get("window", [])}
+        print(f"town seed {seed}, {side} m, {n} queries: R@1m {sum(r['err'] <= 1 for r in rows)}")
+        print("  id              err(m)  win(m)   desc  coarse (desc) cut  sent/n   resc   stage")
+        for r in rows:
+            r["win"] = win.get(r["id"], math.nan)
+            st = stage(r, cfg.place_candidates, cfg.max_pairs)
+            r["stage"] = st
+            if st != "found":
+                print(f"  {r['id']:15s} {r['err']:7.1f} {r['win']:7.1f} {r['desc']:6} {r['coarse']:6} "
+                      f"({r.get('coarse_desc', '-')}) {r['cut']:4} {r['sent']:4}/{r['n_sent']:<4} {r['resc']:5}   {st}")
+            if st != "found" and r["win"] <= 1.0:
+                lost.setdefault(st, []).append(r["id"])
+        everything[spec] = rows
+        sys.stdout.flush()
+    print("window finds, place search misses, by stage lost:")
+    for st, ids in lost.items():
+        print(f"  {st:14s} {len(ids):3d}  {' '.join(ids)}")
+    if a.json:
+        a.json.write_text(json.dumps(everything))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
