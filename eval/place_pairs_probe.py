@@ -125,6 +125,22 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
                     if math.hypot(x - truth[0], y - truth[1]) <= pair_m and _angle(p[3], s.pose.yaw) <= pair_deg:
                         row["resc"] = k
                         break
+                # per rescored pair (the rescore's input order, when it dropped none): its 2 m score,
+                # whether it is the truth's and the descriptor distance of the place it came from
+                fed = sorted(rec["sent"], key=lambda p: -p[0])[:len(rec["rescored"])]
+                if len(fed) == len(rec["rescored"]) == len(sent[:len(fed)]):
+                    place_of = {}
+                    for pl, (a, c) in enumerate(zip(i.tolist(), j.tolist())):
+                        place_of.setdefault((int(a), int(c)), pl)
+                    dd = np.asarray(rec["dd"], float)
+                    hits = []
+                    for p in rec["rescored"]:
+                        x, y = np.asarray(pc.world([p[1]], [p[2]]), float).reshape(2)
+                        hits.append(int(math.hypot(x - truth[0], y - truth[1]) <= pair_m
+                                        and _angle(p[3], s.pose.yaw) <= pair_deg))
+                    row["pair_score"] = [float(p[0]) for p in rec["rescored"]]
+                    row["pair_dd"] = [float(dd[place_of.get((int(p[1]), int(p[2])), 0)]) for p in fed]
+                    row["pair_hit"] = hits
             rows.append(row)
     finally:
         P.local_matched_filter, P.PlaceIndex.best, PY.PyramidRetriever._rescore_pairs = lmf, best, rescore

@@ -80,7 +80,7 @@ class PlaceIndex:
                           None if self.coef is None else self.coef[m], self.scale)
 
     def best(self, q: "QueryDescriptor", n: int, block_m: float, *, phase_weight: float = 0.0,
-             pool: int = 0) -> np.ndarray:
+             pool: int = 0, with_distances: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """Indices of the ``n`` places most similar to query descriptor ``q`` over its observed
         rings, at most one per ``block_m`` square block of the map, most similar first.
 
@@ -90,6 +90,7 @@ class PlaceIndex:
         With ``phase_weight > 0`` the best ``pool`` places by magnitude are ranked again by
         magnitude distance plus ``phase_weight`` times their :meth:`phase_distances` (the
         magnitudes cannot tell a scene from one with its rings turned against each other).
+        ``with_distances``: also the distances that ranked them (ascending), ``(indices, distances)``.
         """
         d2 = self.distances(q.mag, q.rings)
         m = len(d2)
@@ -109,7 +110,8 @@ class PlaceIndex:
                 break
             take = min(m, 4 * take)
         first.sort()
-        return part[sub[first[:n]]]
+        keep = sub[first[:n]]
+        return (part[keep], d2[keep]) if with_distances else part[keep]
 
     def heading_profiles(self, q: "QueryDescriptor", idx: np.ndarray, yaws: np.ndarray) -> np.ndarray:
         """(len(idx), len(yaws)) ``Re sum_{c,r,k>=1} a_place conj(a_query) e^{i k yaw}``: how well

@@ -320,6 +320,15 @@ class PyramidRetriever:
         #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
         place_headings: int = option(2, ge=0)
         place_heading_spread: int = option(1, ge=0)
+        #: the places are ranked for the rescore by their best coarse score minus
+        #: ``place_prior_weight`` x their descriptor distance over the shortlist's median distance
+        #: (0: the coarse score alone). The 4 m filter alone sends the truth's place to the rescore
+        #: less often than the two together (eval/results/city_scale_notes.md, "Session 10, rank6")
+        place_prior_weight: float = option(0.0, ge=0.0)
+        #: only the best ``place_multimode_places`` places (in that order) send all their
+        #: ``headings_per_peak`` heading modes to the rescore, the rest their best one, so that the
+        #: same ``place_rescore_pairs`` reach further down the places (0: every place all its modes)
+        place_multimode_places: int = option(0, ge=0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
         #: marking-only channels are described too, over their first ``place_marking_rings``
@@ -545,8 +554,9 @@ class PyramidRetriever:
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
             return [], surface, C.cell_pool(surface, pc)
-        shortlist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
-                                      phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool)
+        shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
+                                            phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
+                                            with_distances=True)
         chosen = index.places.xy[shortlist]
         yaws = C.yaw_grid(cfg.coarse_rotations)
         heads = None
@@ -581,7 +591,12 @@ class PyramidRetriever:
         # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
         # as many places that score best
         wanted = cfg.place_rescore_pairs or cfg.max_pairs
-        top = np.argsort(-best.max(1), kind="stable")[:wanted]
+        rank = best.max(1)
+        if cfg.place_prior_weight > 0 and len(dist):
+            # the distance over the query's own median: its scale varies by query (observed rings,
+            # channels) while the coarse scores' spread does not
+            rank = rank - cfg.place_prior_weight * dist / max(float(np.median(dist)), 1e-12)
+        top = np.argsort(-rank, kind="stable")[:wanted]
         a_b = np.divmod(at[top], span)
         profiles = vol[top, :, a_b[0], a_b[1]]
         if heads is not None:  # headings not tested cannot be modes
@@ -589,7 +604,9 @@ class PyramidRetriever:
             full[np.arange(len(top))[:, None], heads[top]] = profiles
             profiles = full
         modes = _heading_modes_rows(profiles, yaws, cfg.headings_per_peak, sep)
-        for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
+        for k, (p, a, b, found) in enumerate(zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes)):
+            if 0 < cfg.place_multimode_places <= k:
+                found = found[:1]
             for yaw, s in found:
                 if np.isfinite(s):
                     pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
