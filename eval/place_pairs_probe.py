@@ -6,7 +6,7 @@ of ``fast``) with the place search's steps recorded, and prints per query:
 
 - ``desc``: the shortlist rank (``PlaceIndex.best``) of the first place within ``--near-m`` of
   the truth (inf: not in the ``place_candidates``),
-- ``coarse``: the rank, among the shortlisted places ordered by their best 4 m score, of the
+- ``coarse``: the rank, among the shortlisted places ordered by their best 4 m score alone, of the
   first place whose best offset is within ``--pair-m`` of the truth; ``cut``: how many places
   the pair loop took (the rest are never rescored),
 - ``sent``: the coarse rank of the truth's pair (within ``--pair-m`` and ``--pair-deg``) among
@@ -15,10 +15,17 @@ of ``fast``) with the place search's steps recorded, and prints per query:
 - the final error and, from ``--ref`` (a ``city_variants.py --json`` file), the window's.
 
 and a table of where the queries the window finds and the place search misses were lost.
-Session 9 (city_scale_notes.md, "Session 9, rank5"), tuning seeds only::
+``--json`` also keeps, per query, every shortlisted place's best 4 m score, descriptor distance
+and hit (``place_*``) and every rescored pair's 2 m score, hit and its place's distance
+(``pair_*``): the offline re-rankings of city_scale_notes.md "Session 10, rank6" read those.
+Tuning seeds only; the window reference is a ``city_variants.py --json`` run of the same towns::
 
-    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/place_pairs_probe.py --work /tmp/recall4 \\
-        --towns 8:5000:40 9:5000:40 20:5000:40 21:3000:40 22:2000:40 --ref /tmp/recall4/e2e2.json
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/city_variants.py --work /tmp/rank6 \
+        --towns 20:5000:40 8:5000:30 21:3000:40 22:2000:40 --variants 'window={"place_search_min_km2": -1}' \
+        'main={}' --json /tmp/rank6/ref.json
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/place_pairs_probe.py --work /tmp/rank6 \
+        --towns 20:5000:40 8:5000:30 21:3000:40 22:2000:40 --ref /tmp/rank6/ref.json \
+        --options '{"place_prior_weight": 0}' --json /tmp/rank6/probe.json
 """
 from __future__ import annotations
 
@@ -159,6 +166,31 @@ def stage(r: dict, candidates: int, max_pairs: int) -> str:
     return "refine/rerank"
 
 
+def prior_table(rows: list[dict], weights=(0.0, 0.1, 0.2, 0.3, 0.5, 1.0), ks=(5, 20, 50, 150, 300)) -> list[str]:
+    """Offline: how many queries have a truth's place (best offset within ``--pair-m``) among the best
+    k places when ranked by best 4 m score - w x descriptor distance / the shortlist's median
+    (``place_prior_weight`` w), and the truth's pair among the best k rescored pairs when ranked by
+    2 m score - w x its place's distance / median (a prior on the rescore, not in the library)."""
+
+    def first_hit(score, hit):
+        h = np.flatnonzero(np.asarray(hit, bool)[np.argsort(-score, kind="stable")])
+        return h[0] if len(h) else math.inf
+
+    out = [f"  places: truth's place within the best k of {ks}, by coarse - w dist / median"]
+    pl = [r for r in rows if "place_best" in r]
+    for w in weights:
+        rk = [first_hit(np.array(r["place_best"]) - w * np.array(r["place_dd"]) / max(np.median(r["place_dd"]), 1e-12),
+                        r["place_hit"]) for r in pl]
+        out.append(f"    w {w:4.2f}: " + " ".join(f"{sum(x < k for x in rk):4d}" for k in ks) + f"   of {len(pl)}")
+    out.append(f"  rescored pairs: truth's pair within the best k of {ks}, by 2 m score - w dist / median")
+    pr = [r for r in rows if r.get("pair_score")]
+    for w in weights:
+        rk = [first_hit(np.array(r["pair_score"]) - w * np.array(r["pair_dd"]) / max(np.median(r["place_dd"]), 1e-12),
+                        r["pair_hit"]) for r in pr]
+        out.append(f"    w {w:4.2f}: " + " ".join(f"{sum(x < k for x in rk):4d}" for k in ks) + f"   of {len(pr)}")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, required=True, help="town datasets (reused; made when missing)")
@@ -203,6 +235,7 @@ def main(argv=None) -> int:
     print("window finds, place search misses, by stage lost:")
     for st, ids in lost.items():
         print(f"  {st:14s} {len(ids):3d}  {' '.join(ids)}")
+    print("\n".join(prior_table([r for rows in everything.values() for r in rows])))
     if a.json:
         a.json.write_text(json.dumps(everything))
     return 0

@@ -143,6 +143,44 @@ def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
     assert max(errs) < math.radians(10), np.degrees(errs)
 
 
+def test_best_places_with_distances_are_the_distances_that_ranked_them():
+    rng = np.random.default_rng(4)
+    pi = _lattice_index(rng)
+    q = _query(rng, pi, 3)
+    for kw in ({}, {"phase_weight": 0.5, "pool": 300}):
+        idx, dist = pi.best(q, 30, 24.0, with_distances=True, **kw)
+        assert list(idx) == list(pi.best(q, 30, 24.0, **kw))
+        want = pi.distances(q.mag, 3)[idx]
+        if kw:
+            want = want + 0.5 * pi.phase_distances(q, idx)
+        np.testing.assert_allclose(dist, want, rtol=1e-5, atol=1e-4)
+        assert np.all(np.diff(dist) >= 0)  # most similar first
+
+
+def test_descriptor_prior_sends_the_true_place_when_one_place_is_rescored():
+    # with place_rescore_pairs 2 only the best-ranked place (its two heading modes) is rescored: by
+    # its 4 m score alone a look-alike 306 m away outranks the truth of pose (80, 90), by that
+    # score minus 0.3 x its descriptor distance / the shortlist's median the truth's place wins,
+    # and every pose is found to < 1 m; the other poses are found either way
+    town = toy_town(seed=3, size_m=400.0)
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    poses = [Pose2D(203.0, 196.0, 0.7), Pose2D(120.0, 260.0, -2.0), Pose2D(300.0, 110.0, 2.5),
+             Pose2D(80.0, 90.0, 1.2), Pose2D(250.0, 320.0, -0.4), Pose2D(150.0, 150.0, 3.0)]
+    mi = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0)).prepare_map(town)
+    errs = {}
+    for w in (0.0, 0.3):
+        r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_rescore_pairs=2,
+                                                     place_prior_weight=w))
+        view = r.view(mi, grid)
+        for pose in poses:
+            res = r.retrieve(render_query(town, pose, EgoFrame((200, 200), 0.5)), view)
+            errs[w, pose] = math.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y)
+    assert errs[0.0, poses[3]] > 100.0
+    assert all(errs[0.3, p] < 1.0 for p in poses), errs
+    assert all(errs[0.0, p] < 1.0 for p in poses if p != poses[3]), errs
+    assert PyramidRetriever.Config().place_prior_weight == 0.3
+
+
 def test_rescored_place_pairs_start_the_refine_at_the_fine_pose():
     # the rescore replaces the coarse order and the 4 m lattice pose by the fine level's NCC and its
     # refined pose: the best pair is the truth to under half a coarse pixel and a coarse heading step
@@ -178,6 +216,11 @@ def test_place_rescore_reach_is_bounded_by_the_fine_search():
     PyramidRetriever.Config(place_rescore_m=6.0, fine_wide_pairs=2, fine_wide_search_m=6.0)
     with pytest.raises(ConfigError, match="place_rescore_pairs"):
         from_mapping(PyramidRetriever.Config, {"place_rescore_pairs": -1})
+    with pytest.raises(ConfigError, match="place_prior_weight"):
+        from_mapping(PyramidRetriever.Config, {"place_prior_weight": -0.1})
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="place_prior_weight"):
+            PyramidRetriever.Config(place_prior_weight=bad)
 
 
 def test_rescored_place_pairs_are_refined_within_their_own_reach():

@@ -324,11 +324,7 @@ class PyramidRetriever:
         #: ``place_prior_weight`` x their descriptor distance over the shortlist's median distance
         #: (0: the coarse score alone). The 4 m filter alone sends the truth's place to the rescore
         #: less often than the two together (eval/results/city_scale_notes.md, "Session 10, rank6")
-        place_prior_weight: float = option(0.0, ge=0.0)
-        #: only the best ``place_multimode_places`` places (in that order) send all their
-        #: ``headings_per_peak`` heading modes to the rescore, the rest their best one, so that the
-        #: same ``place_rescore_pairs`` reach further down the places (0: every place all its modes)
-        place_multimode_places: int = option(0, ge=0)
+        place_prior_weight: float = option(0.3, ge=0.0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
         #: marking-only channels are described too, over their first ``place_marking_rings``
@@ -372,6 +368,8 @@ class PyramidRetriever:
             for name in ("place_rescore_m", "place_refine_search_m"):
                 if getattr(self, name) > reach:
                     raise ValueError(f"{name} must not exceed the fine level's search")
+            if not (math.isfinite(self.place_prior_weight) and self.place_prior_weight >= 0):
+                raise ValueError(f"place_prior_weight must be finite and >= 0, got {self.place_prior_weight}")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.place_kernel not in ("batched", "reference"):
@@ -589,7 +587,7 @@ class PyramidRetriever:
         sep = math.radians(cfg.heading_separation_deg)
         pairs = []
         # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
-        # as many places that score best
+        # as many places that rank best (coarse score and, with place_prior_weight, descriptor distance)
         wanted = cfg.place_rescore_pairs or cfg.max_pairs
         rank = best.max(1)
         if cfg.place_prior_weight > 0 and len(dist):
@@ -604,9 +602,7 @@ class PyramidRetriever:
             full[np.arange(len(top))[:, None], heads[top]] = profiles
             profiles = full
         modes = _heading_modes_rows(profiles, yaws, cfg.headings_per_peak, sep)
-        for k, (p, a, b, found) in enumerate(zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes)):
-            if 0 < cfg.place_multimode_places <= k:
-                found = found[:1]
+        for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
             for yaw, s in found:
                 if np.isfinite(s):
                     pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
