@@ -321,6 +321,11 @@ class PyramidRetriever:
         #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
         place_headings: int = option(2, ge=0)
         place_heading_spread: int = option(1, ge=0)
+        #: the places are ranked for the rescore by their best coarse score minus
+        #: ``place_prior_weight`` x their descriptor distance over the shortlist's median distance
+        #: (0: the coarse score alone). The 4 m filter alone sends the truth's place to the rescore
+        #: less often than the two together (eval/results/city_scale_notes.md, "Session 10, rank6")
+        place_prior_weight: float = option(0.3, ge=0.0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = 0.5
         #: marking-only channels are described too, over their first ``place_marking_rings``
@@ -367,6 +372,8 @@ class PyramidRetriever:
             for name in ("place_rescore_m", "place_refine_search_m"):
                 if getattr(self, name) > reach:
                     raise ValueError(f"{name} must not exceed the fine level's search")
+            if not (math.isfinite(self.place_prior_weight) and self.place_prior_weight >= 0):
+                raise ValueError(f"place_prior_weight must be finite and >= 0, got {self.place_prior_weight}")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.place_kernel not in ("batched", "reference"):
@@ -572,8 +579,9 @@ class PyramidRetriever:
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
             return [], surface, C.cell_pool(surface, pc)
-        shortlist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
-                                      phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool)
+        shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
+                                            phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
+                                            with_distances=True)
         chosen = index.places.xy[shortlist]
         yaws = C.yaw_grid(cfg.coarse_rotations)
         heads = None
@@ -606,9 +614,14 @@ class PyramidRetriever:
         sep = math.radians(cfg.heading_separation_deg)
         pairs = []
         # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
-        # as many places that score best
+        # as many places that rank best (coarse score and, with place_prior_weight, descriptor distance)
         wanted = cfg.place_rescore_pairs or cfg.max_pairs
-        top = np.argsort(-best.max(1), kind="stable")[:wanted]
+        rank = best.max(1)
+        if cfg.place_prior_weight > 0 and len(dist):
+            # the distance over the query's own median: its scale varies by query (observed rings,
+            # channels) while the coarse scores' spread does not
+            rank = rank - cfg.place_prior_weight * dist / max(float(np.median(dist)), 1e-12)
+        top = np.argsort(-rank, kind="stable")[:wanted]
         a_b = np.divmod(at[top], span)
         profiles = vol[top, :, a_b[0], a_b[1]]
         if heads is not None:  # headings not tested cannot be modes
