@@ -410,7 +410,7 @@ class PyramidRetriever:
         "supersample", "marking_margin_m", "min_valid_fraction", "min_channel_area_m2", "max_candidates",
         "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
         "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
-        "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_kernel"})
+        "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_kernel", "place_prior_weight"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
