@@ -1,6 +1,8 @@
 """The fast correlation kernels of the pyramid retriever equal the plain FFT ones."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import scipy.fft as sfft
@@ -98,38 +100,40 @@ def test_masked_ncc_shifted_equals_local(with_known, chunked, monkeypatch):
         masked_ncc_shifted(patches, which, vals, w, span=span, groups=np.array([0, 1, 0, 2]), template=template)
 
 
-def test_place_kernel_option():
-    from bevclassic.errors import ConfigError
-    from bevclassic.localizer import Localizer
-    from bevclassic.presets import preset
-    from bevclassic.retrieval.pyramid import PyramidRetriever
+def _modes_by_hand(p, yaws, k, sep):
+    """Circular local maxima, best first, each at least ``sep`` from every better one kept."""
+    from bevclassic.geometry import wrap_angle
 
-    assert PyramidRetriever.Config().place_kernel == "batched"
-    PyramidRetriever.Config(place_kernel="reference")
-    with pytest.raises(ValueError, match="place_kernel"):
-        PyramidRetriever.Config(place_kernel="fft")
-    cfg = preset("fast")
-    cfg["retriever"]["options"] = {"place_kernel": "fft"}
-    with pytest.raises(ConfigError, match="place_kernel"):
-        Localizer(cfg)
+    n = len(p)
+    out = []
+    for i in sorted(range(n), key=lambda i: -p[i]):  # a stable sort: ties keep index order
+        if not (p[i] >= p[i - 1] and p[i] >= p[(i + 1) % n]):
+            continue
+        if all(abs(wrap_angle(yaws[i] - y)) >= sep for y, _ in out):
+            out.append((float(wrap_angle(yaws[i])), float(p[i])))
+        if len(out) == k:
+            break
+    return out
 
 
-def test_heading_modes_rows_equal_heading_modes():
-    # rows with ties, untested (-inf) headings and fewer maxima than asked for: the same modes as
-    # heading_modes row by row, bit for bit
-    from bevclassic.retrieval._common import heading_modes, yaw_grid
-    from bevclassic.retrieval.pyramid import _heading_modes_rows
+def test_heading_modes_rows_are_the_circular_maxima_by_hand():
+    # rows with untested (-inf) headings, flat rows and fewer maxima than asked for; the place
+    # search takes every row at once, the window search one profile at a time
+    from bevclassic.retrieval._common import heading_modes, heading_modes_rows, yaw_grid
 
     rng = np.random.default_rng(3)
     yaws = yaw_grid(36)
-    prof = rng.random((200, 36)).astype(np.float32)
+    prof = rng.random((200, 36)).astype(np.float32)  # distinct values: no ties to order
     prof[::3, rng.integers(0, 36, 30)] = -np.inf
-    prof[1::4] = np.round(prof[1::4] * 4) / 4  # ties
     prof[2] = -np.inf
-    prof[5] = 0.5
+    prof[7, 35] = 2.0  # a maximum on the last heading: its neighbour is the first
     for k, sep in ((2, np.radians(30.0)), (3, np.radians(10.0)), (1, 0.0)):
-        got = list(_heading_modes_rows(prof, yaws, k, sep))
-        assert got == [heading_modes(p, yaws, k, min_separation=sep) for p in prof]
+        want = [_modes_by_hand(p.astype(float), yaws, k, sep) for p in prof]
+        assert list(heading_modes_rows(prof, yaws, k, min_separation=sep)) == want
+        assert [heading_modes(p, yaws, k, min_separation=sep) for p in prof] == want
+    assert heading_modes(prof[7], yaws, 1, min_separation=0.0)[0][1] == 2.0
+    flat = heading_modes(np.full(36, 0.5), yaws, 2, min_separation=0.5)  # every heading a maximum
+    assert [s for _, s in flat] == [0.5, 0.5] and abs(math.remainder(flat[0][0] - flat[1][0], 2 * math.pi)) >= 0.5
 
 
 def test_local_matched_filter_runs_equal_per_heading():

@@ -163,27 +163,50 @@ def nms_peaks(surface: np.ndarray, k: int, radius: float) -> list[tuple[int, int
 
 def heading_modes(profile: np.ndarray, yaws: np.ndarray, k: int, *,
                   min_separation: float) -> list[tuple[float, float]]:
-    """The ``k`` best circular local maxima of a score-vs-heading profile, best first.
+    """The ``k`` best circular local maxima of a score-vs-heading profile, best first, as
+    ``(heading, score)``.
 
     ``yaws`` must be evenly spaced over the full circle. Modes closer than
     ``min_separation`` radians to a better one are dropped.
     """
-    p = np.asarray(profile, float)
+    return next(heading_modes_rows(np.asarray(profile, float)[None], yaws, k, min_separation=min_separation))
+
+
+def heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, *, min_separation: float):
+    """:func:`heading_modes` of each row of ``profiles`` (M, len(yaws)), the array work done for all
+    rows at once; yielded row by row (a caller may stop early)."""
+    p = np.asarray(profiles, float)
     # circular neighbours by slicing (np.roll's generality costs more than the rest of this)
     left, right = np.empty_like(p), np.empty_like(p)
-    left[0], left[1:] = p[-1], p[:-1]
-    right[-1], right[:-1] = p[0], p[1:]
+    left[:, 0], left[:, 1:] = p[:, -1], p[:, :-1]
+    right[:, -1], right[:, :-1] = p[:, 0], p[:, 1:]
     is_max = (p >= left) & (p >= right)
-    order = np.argsort(-p)
-    order = order[is_max[order]].tolist()
-    out: list[tuple[float, float]] = []
-    for i in order:
-        yaw = float(yaws[i])
-        if all(abs(wrap_angle(yaw - y)) >= min_separation for y, _ in out):
-            out.append((float(wrap_angle(yaw)), float(p[i])))
-        if len(out) == k:
-            break
-    return out
+    order = np.argsort(-p, axis=1)
+    yl = [float(y) for y in yaws]
+    wrapped: dict[int, float] = {}
+    far: dict[tuple[int, int], bool] = {}  # separation of lattice headings i, j (the rows share it)
+    for row, ranked, ism in zip(p.tolist(), order.tolist(), is_max.tolist()):
+        found: list[tuple[float, float]] = []
+        idx: list[int] = []
+        for i in ranked:
+            if not ism[i]:
+                continue
+            ok = True
+            for j in idx:
+                f = far.get((i, j))
+                if f is None:
+                    f = far[(i, j)] = abs(wrap_angle(yl[i] - wrapped[j])) >= min_separation
+                if not f:
+                    ok = False
+                    break
+            if ok:
+                if i not in wrapped:
+                    wrapped[i] = float(wrap_angle(yl[i]))
+                found.append((wrapped[i], row[i]))
+                idx.append(i)
+            if len(found) == k:
+                break
+        yield found
 
 
 def parabola(sm: float, s0: float, sp: float) -> float:

@@ -370,19 +370,18 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
                          headings: np.ndarray | None = None, run: int = 1) -> np.ndarray:
     """Matched-filter scores of ``templates`` (R, K, S, S) on ``span x span`` offsets of the whitened
     coarse canvas (K, H, W) from each top-left corner ``(r, c)`` in ``corners`` -> (P, R, span, span);
-    with ``headings`` (P, m) only those templates per corner -> (P, m, span, span). ``run`` > 1: each
-    corner's headings come in runs of ``run`` consecutive template indices (circularly, as
+    with ``headings`` (P, m) only those templates per corner -> (P, m, span, span). Each corner's
+    headings come in runs of ``run`` consecutive template indices (circularly, as
     :func:`heading_indices` gives them, ``run = 2 spread + 1``), and each run is one product."""
     from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
-    from ..ncc import live_channels
+    from ..ncc import live_channels, support_box
 
     # channels the query did not observe have all-zero templates: leaving them out is exact
     live = live_channels(templates)
     live = live if len(live) else np.array([0])
     t = templates[:, live]
     r_n, k_n, s, _ = t.shape
-    w = s + span - 1
     o = span * span
     heads = np.broadcast_to(np.arange(r_n), (len(corners), r_n)) if headings is None else np.asarray(headings)
     if run < 1 or heads.shape[1] % run:
@@ -391,21 +390,6 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     if not len(corners):
         return out.reshape(0, heads.shape[1], span, span)
     r0, c0 = np.asarray(corners, np.intp).reshape(-1, 2).T
-    if run == 1:
-        # one row per place: its (K, w, w) patch of the canvas, gathered in one indexing
-        windows = sliding_window_view(coarse, (w, w), axis=(1, 2)).transpose(1, 2, 0, 3, 4)  # (H', W', K, w, w)
-        patches = np.asarray(windows[r0[:, None], c0[:, None], live[None, :]], np.float32).reshape(len(corners), -1)
-        # per heading, its template at every offset of a patch (zero elsewhere), as the rows of one
-        # matrix: the places testing that heading are then one product (P_h, K w w) x (K w w, span^2).
-        # A product per place instead would copy its patch span^2 times for only m template columns
-        shifted = np.zeros((span, span, k_n, w, w), np.float32)
-        for h in np.unique(heads):
-            p, slot = np.nonzero(heads == h)
-            for a in range(span):
-                for b in range(span):
-                    shifted[a, b, :, a:a + s, b:b + s] = t[h]
-            out[p, slot] = patches[p] @ shifted.reshape(o, -1).T
-        return out.reshape(len(corners), heads.shape[1], span, span)
     # runs: each place's patch is gathered once per run, not once per heading, and a run's
     # headings are the columns of one product (P_run, L) x (L, run span^2). Each channel takes
     # only the box its templates cover (plus the offsets): the marking channels' disc is often a
@@ -415,8 +399,6 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     start = runs[:, :, 0]
     if not (runs == (start[..., None] + np.arange(run)) % r_n).all():
         raise ValueError("headings must come in runs of consecutive template indices (mod the templates)")
-    from ..ncc import support_box
-
     boxes = [support_box(np.any(t[:, c] != 0, axis=0)) or (slice(0, s), slice(0, s)) for c in range(k_n)]
     sizes = [(b[0].stop - b[0].start + span - 1, b[1].stop - b[1].start + span - 1) for b in boxes]
     ends = np.cumsum([h * w_ for h, w_ in sizes])

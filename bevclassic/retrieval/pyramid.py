@@ -49,7 +49,6 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -346,12 +345,6 @@ class PyramidRetriever:
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
         place_refine_search_m: float = option(4.0, ge=0.0)
-        #: the place search's kernels, the same scores up to the float summation order: ``"batched"``
-        #: (the rescore by :func:`~bevclassic.ncc.masked_ncc_shifted`, one product per heading over the
-        #: pairs at it; the place filter one product per run of headings) or ``"reference"`` (the
-        #: rescore by the refine's :func:`~bevclassic.ncc.masked_ncc_local`, the filter one product
-        #: per heading)
-        place_kernel: Literal["batched", "reference"] = "batched"
 
         def __post_init__(self):
             if self.place_harmonics < 0:
@@ -376,8 +369,6 @@ class PyramidRetriever:
                 raise ValueError(f"place_prior_weight must be finite and >= 0, got {self.place_prior_weight}")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
-            if self.place_kernel not in ("batched", "reference"):
-                raise ValueError(f"place_kernel must be 'batched' or 'reference', got {self.place_kernel!r}")
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
             if self.place_headings > self.coarse_rotations:
@@ -410,7 +401,7 @@ class PyramidRetriever:
         "supersample", "marking_margin_m", "min_valid_fraction", "min_channel_area_m2", "max_candidates",
         "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
         "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
-        "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_kernel", "place_prior_weight"})
+        "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_prior_weight"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -599,8 +590,7 @@ class PyramidRetriever:
         ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
         # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
         vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads,
-                                     run=1 if heads is None or cfg.place_kernel == "reference" else
-                                     2 * cfg.place_heading_spread + 1)
+                                     run=1 if heads is None else 2 * cfg.place_heading_spread + 1)
         best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
         off = np.arange(span) - t
         rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
@@ -628,7 +618,7 @@ class PyramidRetriever:
             full = np.full((len(top), len(yaws)), -np.inf, np.float32)
             full[np.arange(len(top))[:, None], heads[top]] = profiles
             profiles = full
-        modes = _heading_modes_rows(profiles, yaws, cfg.headings_per_peak, sep)
+        modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
         for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
             for yaw, s in found:
                 if np.isfinite(s):
@@ -656,8 +646,7 @@ class PyramidRetriever:
         span = cfg.place_rescore_span_deg
         hyps = self._local_search(qf, index.fine, pf, centres, [p[3] for p in pairs], weights, active, support,
                                   resolution=cfg.fine_resolution, search_m=cfg.place_rescore_m, span_deg=span,
-                                  step_deg=span if span > 0 else cfg.fine_step_deg,
-                                  kernel="local" if cfg.place_kernel == "reference" else "shifted")
+                                  step_deg=span if span > 0 else cfg.fine_step_deg, kernel="shifted")
         hyps = [h for h in hyps if h is not None]
         if not hyps:
             return []
@@ -790,8 +779,10 @@ class PyramidRetriever:
         ``yaws`` one heading per centre. Each is searched over +-``search_m`` and
         +-``span_deg`` in ``step_deg`` steps, with sub-pixel and sub-step peaks by parabola.
         Returns one ``(score, cell, x, y, yaw)`` per hypothesis, ``None`` where no offset
-        lies inside the window. ``kernel``: ``"local"`` (:func:`~bevclassic.ncc.masked_ncc_local`) or
-        ``"shifted"`` (:func:`~bevclassic.ncc.masked_ncc_shifted`, see ``place_kernel``).
+        lies inside the window. ``kernel``: ``"local"`` (:func:`~bevclassic.ncc.masked_ncc_local`, whose
+        scores the refine and the window search are defined by) or ``"shifted"``
+        (:func:`~bevclassic.ncc.masked_ncc_shifted`, the same scores up to the float summation order,
+        cheaper for the place search's rescore: a few hundred pairs at a few dozen headings).
         """
         t = int(math.ceil(search_m / resolution))
         nrot = int(round(span_deg / step_deg))
@@ -932,40 +923,6 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
-
-
-def _heading_modes_rows(profiles: np.ndarray, yaws: np.ndarray, k: int, sep: float):
-    """:func:`~bevclassic.retrieval._common.heading_modes` of each row of ``profiles`` (M, len(yaws)),
-    the same modes in the same order (the same sort per row, the same separation test), with the
-    array work done for all rows at once; yielded row by row (a caller may stop early)."""
-    from ..geometry import wrap_angle
-
-    p = np.asarray(profiles, float)
-    is_max = (p >= np.roll(p, 1, 1)) & (p >= np.roll(p, -1, 1))
-    order = np.argsort(-p, axis=1)
-    yl = [float(y) for y in yaws]
-    wrapped = [float(wrap_angle(y)) for y in yl]
-    far: dict[tuple[int, int], bool] = {}  # separation of lattice headings i, j, as heading_modes tests it
-    for row, ranked, ism in zip(p.tolist(), order.tolist(), is_max.tolist()):
-        found: list[tuple[float, float]] = []
-        idx: list[int] = []
-        for i in ranked:
-            if not ism[i]:
-                continue
-            ok = True
-            for j in idx:
-                f = far.get((i, j))
-                if f is None:
-                    f = far[(i, j)] = abs(wrap_angle(yl[i] - wrapped[j])) >= sep
-                if not f:
-                    ok = False
-                    break
-            if ok:
-                found.append((wrapped[i], row[i]))
-                idx.append(i)
-            if len(found) == k:
-                break
-        yield found
 
 
 def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
