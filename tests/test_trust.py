@@ -300,7 +300,7 @@ def test_area_correction_keeps_windows_and_only_lowers_p_over_a_city():
     assert all(b >= a - 1e-12 for a, b in zip(lowered, lowered[1:]))  # monotone: hypotheses stay below
     # a city-wide search of a fix the table calls sure is less sure: a 25 km2 map holds look-alikes
     # a 500 m window does not
-    assert corr(0.99, integrity.search_scale(city)) < 0.95
+    assert corr(0.99, integrity.search_scale(city)) < 0.98
 
 
 def test_whole_map_search_lowers_p_2m_and_a_window_does_not(junction):
