@@ -35,3 +35,10 @@ def grid_roads(rng, size_px: int, first: int, widths: tuple[int, int], gaps: tup
 @pytest.fixture
 def data_dir() -> Path:
     return real_data()
+
+
+@pytest.fixture(autouse=True)
+def _default_raster_limit(monkeypatch):
+    # the tests assert the default raster limit; a user's BEVCLASSIC_MAX_RASTER_MB must not change
+    # their outcome (tests of the variable set it themselves)
+    monkeypatch.delenv("BEVCLASSIC_MAX_RASTER_MB", raising=False)
