@@ -126,6 +126,25 @@ class Sample:
         return self.window.grid.cell_of(self.pose.xy)
 
 
+def tuning_towns(work: Path, specs: Sequence[str]) -> Iterator[tuple[int, int, int, Path]]:
+    """``(seed, side m, queries, dataset)`` of each ``SEED:SIDE_M:QUERIES`` in ``specs``: a noisy
+    whole-town dataset under ``work/s<seed>``, written when missing or too short. Tuning scripts
+    only: a seed >= 100 (a reporting seed) stops the run."""
+    from bevclassic.synth import write_dataset
+
+    for spec in specs:
+        try:
+            seed, side, n = (int(v) for v in spec.split(":"))
+        except ValueError:
+            raise SystemExit(f"--towns {spec!r}: expected SEED:SIDE_M:QUERIES, e.g. 20:5000:40") from None
+        if seed >= 100:
+            raise SystemExit(f"--towns {spec}: seed {seed} is a reporting seed; tuning uses seeds < 100")
+        d = Path(work) / f"s{seed}"
+        if not (d / "samples.jsonl").is_file() or sum(1 for _ in open(d / "samples.jsonl")) < n:
+            write_dataset(d, seed=seed, samples=n, level="noisy", town_size_m=float(side), overwrite=True)
+        yield seed, side, n, d
+
+
 _TOWNS: dict = {}
 
 

@@ -123,18 +123,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="also write every row here")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bevclassic.synth import write_dataset
+    from _common import tuning_towns
 
     variants = dict(_variant(v) for v in a.variants)
     pooled: dict[str, list[dict]] = {k: [] for k in variants}
     everything = {}
-    for spec in a.towns:
-        seed, side, n = (int(v) for v in spec.split(":"))
-        if seed >= 100:
-            raise SystemExit(f"--towns {spec}: seed {seed} is a reporting seed; tuning uses seeds < 100")
-        d = a.work / f"s{seed}"
-        if not (d / "samples.jsonl").is_file() or sum(1 for _ in open(d / "samples.jsonl")) < n:
-            write_dataset(d, seed=seed, samples=n, level="noisy", town_size_m=float(side), overwrite=True)
+    for seed, side, n, d in tuning_towns(a.work, a.towns):
+        spec = f"{seed}:{side}:{n}"
         rows = run_town(d, n, variants)
         everything[spec] = rows
         print(f"town seed {seed}, {side} m, {n} queries")

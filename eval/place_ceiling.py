@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", action="store_true", help="print the per-dimension noise of the first variant")
     ap.add_argument("--json", type=Path, help="also write every row here")
     a = ap.parse_args(argv)
-    from bevclassic.synth import write_dataset
+    from _common import tuning_towns
 
     variants = dict(_variant(v) for v in a.variants)
     cfg = _localizer().retriever.config  # the candidates run_town queries with
@@ -181,13 +181,8 @@ def main(argv=None) -> int:
     pooled = {k: {"rows": [], "bytes": 0} for k in variants}
     noise_sum = noise_cnt = noise_names = None
     everything = {}
-    for spec in a.towns:
-        seed, side, n = (int(v) for v in spec.split(":"))
-        if seed >= 100:
-            raise SystemExit(f"--towns {spec}: seed {seed} is a reporting seed; tuning uses seeds < 100")
-        d = a.work / f"s{seed}"
-        if not (d / "samples.jsonl").is_file() or sum(1 for _ in open(d / "samples.jsonl")) < n:
-            write_dataset(d, seed=seed, samples=n, level="noisy", town_size_m=float(side), overwrite=True)
+    for seed, side, n, d in tuning_towns(a.work, a.towns):
+        spec = f"{seed}:{side}:{n}"
         rows = run_town(d, n, variants, a.near_m, a.rank_n)
         print(f"town seed {seed}, {side} m, {n} queries")
         print("\n".join(summary(rows, cands)), flush=True)

@@ -204,19 +204,14 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bevclassic.retrieval.pyramid import PyramidRetriever
-    from bevclassic.synth import write_dataset
+    from _common import tuning_towns
 
     options = json.loads(a.options)
     cfg = PyramidRetriever.Config(**{k: v for k, v in options.items()})
     ref = json.loads(a.ref.read_text()) if a.ref else {}
     everything, lost = {}, {}
-    for spec in a.towns:
-        seed, side, n = (int(v) for v in spec.split(":"))
-        if seed >= 100:
-            raise SystemExit(f"--towns {spec}: seed {seed} is a reporting seed; tuning uses seeds < 100")
-        d = a.work / f"s{seed}"
-        if not (d / "samples.jsonl").is_file() or sum(1 for _ in open(d / "samples.jsonl")) < n:
-            write_dataset(d, seed=seed, samples=n, level="noisy", town_size_m=float(side), overwrite=True)
+    for seed, side, n, d in tuning_towns(a.work, a.towns):
+        spec = f"{seed}:{side}:{n}"
         rows = run_town(d, n, options, a.near_m, a.pair_m, a.pair_deg)
         win = {x["id"]: x["err"] for x in ref.get(spec, {}).get("window", [])}
         print(f"town seed {seed}, {side} m, {n} queries: R@1m {sum(r['err'] <= 1 for r in rows)}")
