@@ -38,6 +38,15 @@ def test_matched_filter_quarter_equals_turned_templates(padded):
     np.testing.assert_allclose(got, ref, atol=1e-4 * np.abs(ref).max())
 
 
+def _patches(rng, n, k, size, with_known):
+    """``n`` random map patches of ``k`` channels, zero where a random 20 % is unknown (with_known)."""
+    known = (rng.random((n, size, size)) > 0.2).astype(np.float32) if with_known else None
+    patches = rng.random((n, k, size, size)).astype(np.float32)
+    if with_known:
+        patches *= known[:, None]
+    return patches, known
+
+
 @pytest.mark.parametrize("with_known", [False, True])
 @pytest.mark.parametrize("boxes", [False, True])
 def test_masked_ncc_local_equals_fft(with_known, boxes):
@@ -46,10 +55,7 @@ def test_masked_ncc_local_equals_fft(with_known, boxes):
     rng = np.random.default_rng(1)
     k, s, span = 4, 20, 5
     size = s + span - 1
-    known = (rng.random((3, size, size)) > 0.2).astype(np.float32) if with_known else None
-    patches = rng.random((3, k, size, size)).astype(np.float32)
-    if with_known:
-        patches *= known[:, None]
+    patches, known = _patches(rng, 3, k, size, with_known)
     which = np.array([0, 2, 2, 1, 0])
     groups = np.array([0, 1, 0, 1])
     w = (rng.random((5, 2, s, s)) > 0.3).astype(np.float32)
@@ -79,11 +85,7 @@ def test_masked_ncc_shifted_equals_local(with_known, chunked, monkeypatch):
         monkeypatch.setattr(ncc, "_BATCH_FLOATS", 400)  # 1-2 hypotheses per product
     rng = np.random.default_rng(2)
     k, s, span = 4, 18, 3
-    size = s + span - 1
-    known = (rng.random((4, size, size)) > 0.2).astype(np.float32) if with_known else None
-    patches = rng.random((4, k, size, size)).astype(np.float32)
-    if with_known:
-        patches *= known[:, None]
+    patches, known = _patches(rng, 4, k, s + span - 1, with_known)
     which = np.array([0, 2, 2, 1, 0, 3, 3, 1])
     template = np.array([1, 0, 2, 1, 1, 2, 0, 0])
     groups = np.array([0, 1, 0, 1])
