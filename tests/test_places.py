@@ -2,6 +2,7 @@
 and the harmonics' phases give the heading back."""
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -336,9 +337,10 @@ def test_bad_place_descriptor_options_raise():
         with pytest.raises(ValueError, match=r"place_noise\['walkway'\]"):
             PyramidRetriever.Config(place_noise=bad)
     # a name that is no channel (misspelt, renamed) must not silently keep weight 1
+    with pytest.raises(ValueError, match=r"place_noise names no channel \['walkways'\]"):
+        PyramidRetriever.Config(place_noise={"walkways": [[0.1, 0.2, 0.3]] * 5})
     with pytest.raises(ConfigError, match=r"place_noise names no channel \['walkways'\]"):
-        PyramidRetriever(PyramidRetriever.Config(place_noise={"walkways": [[0.1, 0.2, 0.3]] * 5}))
-    PyramidRetriever(PyramidRetriever.Config(place_noise={"walkway": [[0.1, 0.2, 0.3]] * 5}))
+        from_mapping(PyramidRetriever.Config, {"place_noise": {"walkways": [[0.1, 0.2, 0.3]] * 5}})
     town = toy_town(seed=3, size_m=200.0)
     r = PyramidRetriever()
     canvas = F.map_canvas(town, town.frame.bounds, r.specs, resolution=4.0, pad=13, edge_sigma_m=3.0)
@@ -349,3 +351,41 @@ def test_bad_place_descriptor_options_raise():
         P.build_places(canvas, r.specs, weights=np.ones((3, 5, 3)), **kw)
     with pytest.raises(ValueError, match=">= 0"):
         P.build_places(canvas, r.specs, weights=-np.ones(3), **kw)
+
+
+def test_a_partial_noise_table_changes_its_channels_only():
+    # the fitted table stays for every channel a user's table does not name (a --set of one
+    # channel's row must not unweight the other five), a channel is found however its classes are
+    # written, None drops a row, {} turns the weighting off
+    from bevclassic.presets import resolve
+
+    default = PyramidRetriever.Config()
+    row = [[0.3, 0.3, 1.0]] * 5
+    one = PyramidRetriever.Config(place_noise={"carpark_area": row})
+    assert one.place_noise == {**default.place_noise, "carpark_area": row}
+    from bevclassic.config import parse_overrides
+
+    _, cfg = resolve("fast", parse_overrides([f"retriever.options.place_noise.carpark_area={json.dumps(row)}"]))
+    assert cfg["retriever"]["options"]["place_noise"] == {"carpark_area": row}  # what the user wrote
+    from bevclassic.config import from_mapping
+
+    r = from_mapping(PyramidRetriever.Config, cfg["retriever"]["options"])
+    assert r.place_noise == one.place_noise
+    spelt = PyramidRetriever.Config(channels={"drivable_area": 1.0, "stop_line + ped_crossing": 1.0},
+                                    place_noise={"ped_crossing+stop_line": row[:5]})
+    assert spelt.place_noise == {"drivable_area": default.place_noise["drivable_area"],
+                                 "stop_line + ped_crossing": row}
+    # the default table on fewer channels: theirs, by the retriever's spelling
+    few = PyramidRetriever.Config(channels={"drivable_area": 1.0, "stop_line+ped_crossing": 0.5})
+    assert few.place_noise == {"drivable_area": default.place_noise["drivable_area"],
+                               "stop_line+ped_crossing": default.place_noise["ped_crossing+stop_line"]}
+    dropped = PyramidRetriever.Config(place_noise={"walkway": None})
+    assert "walkway" not in dropped.place_noise and len(dropped.place_noise) == len(default.place_noise) - 1
+    assert PyramidRetriever.Config(place_noise={}).place_noise == {}
+    specs = PyramidRetriever(one).specs
+    w1 = P.noise_weights(specs, one.place_noise, 0.1, 5, 2, True)
+    w0 = P.noise_weights(specs, default.place_noise, 0.1, 5, 2, True)
+    carpark = [i for i, c in enumerate(P.place_channels(specs, True)) if specs[c].name == "carpark_area"]
+    others = [i for i in range(len(w0)) if i not in carpark]
+    np.testing.assert_array_equal(w1[others], w0[others])
+    assert w1[carpark].max() < w0[carpark].max()

@@ -201,12 +201,52 @@ def default_place_noise() -> dict[str, list]:
     return {k: [None if r is None else list(r) for r in v] for k, v in PLACE_NOISE.items()}
 
 
+def channel_key(name: str) -> tuple[bool, tuple[str, ...]]:
+    """A channel by what it describes (edge or area, its set of classes), however its name is
+    written: ``"stop_line + ped_crossing"`` is ``"ped_crossing+stop_line"``."""
+    edge = name.startswith("edge:")
+    return edge, tuple(sorted(c.strip() for c in (name[5:] if edge else name).split("+")))
+
+
+def resolve_noise(noise, channels) -> dict[str, list]:
+    """The noise table of the retriever's ``channels`` (names with a positive weight), by their
+    names: ``{}`` turns the noise weighting off; otherwise a channel takes the row ``noise`` gives
+    it (``None``: no fitted noise, weight 1) or else :data:`PLACE_NOISE`'s, so a table naming one
+    channel changes that channel only. A name in ``noise`` that is none of ``channels`` raises
+    (unless ``noise`` is :data:`PLACE_NOISE`, which names the default channels)."""
+    if not isinstance(noise, dict):
+        raise ValueError(f"place_noise must be a mapping of channel -> rings, got {noise!r}")
+    if not noise:
+        return {}
+
+    def lists(table):
+        return {k: None if v is None else [None if r is None else list(r) for r in v] for k, v in table.items()}
+
+    given = {channel_key(k): v for k, v in lists(noise).items()}
+    if len(given) < len(noise):
+        raise ValueError(f"place_noise names one channel twice: {sorted(noise)}")
+    default = {channel_key(k): v for k, v in default_place_noise().items()}
+    names = {channel_key(c): c for c in channels}
+    unknown = sorted(k for k in noise if channel_key(k) not in names)
+    if unknown and given != default:
+        raise ValueError(f"place_noise names no channel {unknown} (channels with a positive weight: "
+                         f"{', '.join(channels)})")
+    out = {}
+    for key, name in names.items():
+        row = given[key] if key in given else default.get(key)
+        if row is not None:
+            out[name] = row
+    return out
+
+
 def check_noise(noise, rings: int, harmonics: int) -> None:
     """Raise ValueError unless every entry of ``noise`` (channel -> per ring None or
     ``harmonics + 1`` numbers >= 0) has ``rings`` rings."""
     if not isinstance(noise, dict):
         raise ValueError(f"place_noise must be a mapping of channel -> rings, got {noise!r}")
     for name, per_ring in noise.items():
+        if per_ring is None:
+            continue  # no fitted noise for this channel
         if not isinstance(per_ring, (list, tuple)) or len(per_ring) != rings:
             raise ValueError(f"place_noise[{name!r}] needs place_rings = {rings} rings (None or place_harmonics + 1 = "
                              f"{harmonics + 1} numbers each), got {per_ring!r}; give a table of that shape, or "
@@ -222,22 +262,16 @@ def check_noise(noise, rings: int, harmonics: int) -> None:
 
 def noise_weights(specs, noise, floor: float, rings: int, harmonics: int, markings: bool) -> np.ndarray:
     """(described channels, rings, harmonics + 1) weights ``(1 + floor) / (noise + floor)`` of each
-    dimension's squared distance (1: a channel or ring without a fitted noise). ``noise`` is the
-    whole table: a channel it does not name gets weight 1; a name that is no channel raises,
-    unless the table is :data:`PLACE_NOISE` (it names the default channels, of which a
-    retriever may use a few)."""
+    dimension's squared distance (1: a channel or ring without a fitted noise); ``noise`` as
+    :func:`resolve_noise` reads it."""
+    noise = resolve_noise(noise, [s.name for s in specs])
     check_noise(noise, rings, harmonics)
     if not floor > 0:
         raise ValueError(f"place_noise_floor must be positive, got {floor}")
-    names = [s.name for s in specs]
-    unknown = sorted(set(noise) - set(names))
-    if unknown and noise != default_place_noise():
-        # a misspelt or renamed channel would otherwise keep weight 1 without a word
-        raise ValueError(f"place_noise names no channel {unknown} (channels: {', '.join(names)})")
     chans = place_channels(specs, markings)
     w = np.ones((len(chans), rings, harmonics + 1))
     for a, c in enumerate(chans):
-        for r, v in enumerate(noise.get(specs[c].name, [None] * rings)):
+        for r, v in enumerate(noise.get(specs[c].name) or [None] * rings):
             if v is not None:
                 w[a, r] = (1.0 + floor) / (np.asarray(v, float) + floor)
     return w

@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import option
-from ..errors import ConfigError, InputError
+from ..errors import InputError
 from ..geometry import MapFrame
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
@@ -331,8 +331,10 @@ class PyramidRetriever:
         #: rings (perception sees paint only near the car; 0: not described)
         place_marking_rings: int = option(2, ge=0)
         #: each descriptor dimension's squared distance is weighted by ``(1 + floor) / (noise + floor)``
-        #: (``place_noise``: channel -> per ring None or the noise of harmonics 0..place_harmonics,
-        #: :data:`~bevclassic.retrieval.places.PLACE_NOISE`; {}: unweighted)
+        #: (``place_noise``: channel -> per ring None or the noise of harmonics 0..place_harmonics;
+        #: a channel not named keeps :data:`~bevclassic.retrieval.places.PLACE_NOISE`'s row, None
+        #: drops it; {}: unweighted). Stored resolved against ``channels``
+        #: (:func:`~bevclassic.retrieval.places.resolve_noise`)
         place_noise: dict[str, list] = field(default_factory=P.default_place_noise)
         place_noise_floor: float = option(0.1, gt=0.0)
         #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
@@ -354,6 +356,11 @@ class PyramidRetriever:
                 raise ValueError("place_harmonics 0 needs place_headings 0 and place_phase_weight 0")
             if self.place_marking_rings > self.place_rings:
                 raise ValueError(f"place_marking_rings must not exceed place_rings ({self.place_rings})")
+            try:
+                described = [k for k, w in self.channels.items() if float(w) > 0]
+            except (TypeError, ValueError, AttributeError):
+                described = []  # a malformed channels mapping: parse_channels says what is wrong
+            self.place_noise = P.resolve_noise(self.place_noise, described)
             P.check_noise(self.place_noise, self.place_rings, self.place_harmonics)
             for name in ("place_rings", "place_candidates"):
                 if getattr(self, name) < 1:
@@ -406,12 +413,6 @@ class PyramidRetriever:
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
         self.specs = F.parse_channels(self.config.channels, where="retriever[pyramid].channels")
-        cfg = self.config
-        try:  # the noise table against the channels (the config alone does not know their names)
-            P.noise_weights(self.specs, cfg.place_noise, cfg.place_noise_floor, cfg.place_rings, cfg.place_harmonics,
-                            cfg.place_marking_rings > 0)
-        except ValueError as e:
-            raise ConfigError(f"retriever[pyramid].{e}") from None
 
     def index_config(self) -> dict:
         """The options :meth:`prepare_map` reads (every option but :attr:`QUERY_OPTIONS`): the map
