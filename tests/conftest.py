@@ -37,8 +37,13 @@ def data_dir() -> Path:
     return real_data()
 
 
-@pytest.fixture(autouse=True)
-def _default_raster_limit(monkeypatch):
-    # the tests assert the default raster limit; a user's BEVCLASSIC_MAX_RASTER_MB must not change
-    # their outcome (tests of the variable set it themselves)
-    monkeypatch.delenv("BEVCLASSIC_MAX_RASTER_MB", raising=False)
+@pytest.fixture(scope="session", autouse=True)
+def _isolated_environment():
+    # the tests assert the default raster limit and write their map indexes beside their own
+    # datasets: a user's BEVCLASSIC_MAX_RASTER_MB or BEVCLASSIC_INDEX_CACHE must neither change an
+    # outcome nor receive the tests' files. Session scope: before every module's fixtures (tests of
+    # the variables set them themselves)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.delenv("BEVCLASSIC_MAX_RASTER_MB", raising=False)
+        mp.delenv("BEVCLASSIC_INDEX_CACHE", raising=False)
+        yield

@@ -336,6 +336,10 @@ def test_bad_place_descriptor_options_raise():
     for bad in ({"walkway": [[0.1, 0.2]] * 5}, {"walkway": [[0.1, -0.2, 0.3]] * 5}, {"walkway": "x"}):
         with pytest.raises(ValueError, match=r"place_noise\['walkway'\]"):
             PyramidRetriever.Config(place_noise=bad)
+    # built directly, a config still keeps its options' ranges (-5 pairs took every place but five)
+    for bad in ({"place_rescore_pairs": -5}, {"place_headings": -1}, {"place_candidates": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            PyramidRetriever.Config(**bad)
     # a name that is no channel (misspelt, renamed) must not silently keep weight 1
     with pytest.raises(ValueError, match=r"place_noise names no channel \['walkways'\]"):
         PyramidRetriever.Config(place_noise={"walkways": [[0.1, 0.2, 0.3]] * 5})

@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import option
+from ..config import check_options, option
 from ..errors import InputError
 from ..geometry import MapFrame
 from ..grid import SearchGrid
@@ -349,6 +349,7 @@ class PyramidRetriever:
         place_refine_search_m: float = option(4.0, ge=0.0)
 
         def __post_init__(self):
+            check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
             if self.place_harmonics < 0:
                 raise ValueError("place_harmonics must be >= 0")
             if self.place_harmonics == 0 and (self.place_headings > 0 or self.place_phase_weight > 0):
