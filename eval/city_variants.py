@@ -53,17 +53,16 @@ def run_town(path: Path, n: int, variants: dict[str, dict]) -> dict[str, list[di
         # whole-map variants use the place search at any area; window variants never see one
         cfg["retriever"]["options"] = {"place_search_min_km2": 0.0, **opts}
         locs[name] = Localizer(cfg)
-    # variants whose place descriptors differ need their own map index (the other levels are
-    # the same, but prepare_map builds them together)
-    build_keys = ("place_rings", "place_harmonics", "place_stride_m", "place_marking_rings", "place_noise",
-                  "place_noise_floor")
+    # variants share a map index exactly when the options it is built from agree
+    # (PyramidRetriever.index_config: every option but the query-only ones); a window variant is
+    # searched on the index of its own options too
     indexes: dict[str, object] = {}
     index_of = {}
-    for name in sorted(variants, key=lambda k: k.startswith("window")):  # windows use any index
-        key = json.dumps({k: variants[name].get(k) for k in build_keys}, sort_keys=True)
-        if key not in indexes and (not name.startswith("window") or not indexes):
+    for name in variants:
+        key = json.dumps(locs[name].retriever.index_config(), sort_keys=True, default=str)
+        if key not in indexes:
             indexes[key] = locs[name].retriever.prepare_map(full)
-        index_of[name] = indexes[key] if key in indexes else next(iter(indexes.values()))
+        index_of[name] = indexes[key]
     whole = whole_map_grid(full.frame.bounds)
     views: dict = {}
     rows: dict[str, list[dict]] = {k: [] for k in variants}

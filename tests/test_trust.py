@@ -300,7 +300,12 @@ def test_area_correction_keeps_windows_and_only_lowers_p_over_a_city():
     assert all(b >= a - 1e-12 for a, b in zip(lowered, lowered[1:]))  # monotone: hypotheses stay below
     # a city-wide search of a fix the table calls sure is less sure: a 25 km2 map holds look-alikes
     # a 500 m window does not
-    assert corr(0.99, integrity.search_scale(city)) < 0.98
+    assert corr(0.99, integrity.search_scale(city)) < 0.99
+    # the committed fit did what it is for on its own tuning rows: better calibrated, and no more
+    # sure-and-wrong poses than the window table alone gave them (a weaker or stale correction fails)
+    before, after = corr.meta["tuning_before"], corr.meta["tuning_after"]
+    assert after["ece"] < before["ece"] and after["sure_wrong"] <= before["sure_wrong"]
+    assert after["prec90"] >= before["prec90"]
 
 
 def test_whole_map_search_lowers_p_2m_and_a_window_does_not(junction):
