@@ -132,10 +132,12 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
                     if math.hypot(x - truth[0], y - truth[1]) <= pair_m and _angle(p[3], s.pose.yaw) <= pair_deg:
                         row["resc"] = k
                         break
-                # per rescored pair (the rescore's input order, when it dropped none): its 2 m score,
+                # per rescored pair (the rescore's input order, which holds only when it dropped
+                # none: a hypothesis without an offset inside the map is left out): its 2 m score,
                 # whether it is the truth's and the descriptor distance of the place it came from
-                fed = sorted(rec["sent"], key=lambda p: -p[0])[:len(rec["rescored"])]
-                if len(fed) == len(rec["rescored"]) == len(sent[:len(fed)]):
+                # (NaN: no shortlisted place's best offset is at that pair)
+                fed = sorted(rec["sent"], key=lambda p: -p[0])[:rc.place_rescore_pairs]
+                if len(fed) == len(rec["rescored"]):
                     place_of = {}
                     for pl, (a, c) in enumerate(zip(i.tolist(), j.tolist())):
                         place_of.setdefault((int(a), int(c)), pl)
@@ -146,7 +148,8 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
                         hits.append(int(math.hypot(x - truth[0], y - truth[1]) <= pair_m
                                         and _angle(p[3], s.pose.yaw) <= pair_deg))
                     row["pair_score"] = [float(p[0]) for p in rec["rescored"]]
-                    row["pair_dd"] = [float(dd[place_of.get((int(p[1]), int(p[2])), 0)]) for p in fed]
+                    row["pair_dd"] = [float(dd[place_of[(int(p[1]), int(p[2]))]]) if (int(p[1]), int(p[2])) in place_of
+                                      else math.nan for p in fed]
                     row["pair_hit"] = hits
             rows.append(row)
     finally:
