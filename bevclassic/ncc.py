@@ -220,8 +220,11 @@ def _by_group(box_kernel, patches, which, vals, wts, *, span, groups, known, tem
         if len(chans) == 0 or box is None:
             continue  # no channel, or no support: flat, NCC 0
         (r0, r1), (c0, c1) = ((b.start, b.stop) for b in box)
+        # consecutive channels as a slice: a view of the patches, not a copy of every patch
+        # (the kernels gather the patches their hypotheses use themselves)
+        pick = slice(chans[0], chans[-1] + 1) if chans[-1] - chans[0] == len(chans) - 1 else chans
         out[:, chans] = box_kernel(
-            patches[:, chans, r0:r1 + span - 1, c0:c1 + span - 1], which,
+            patches[:, pick, r0:r1 + span - 1, c0:c1 + span - 1], which,
             vals[used[:, None], chans, r0:r1, c0:c1], wg[used, g:g + 1, r0:r1, c0:c1], tix, span=span,
             known=None if known is None else known[:, r0:r1 + span - 1, c0:c1 + span - 1], min_var=min_var)
     return out

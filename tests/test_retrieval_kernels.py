@@ -68,11 +68,13 @@ def test_masked_ncc_local_equals_fft(with_known, boxes):
     np.testing.assert_allclose(got, ref, atol=1e-4)
 
 
-@pytest.mark.parametrize("with_known, chunked", [(False, False), (True, False), (True, True)])
-def test_masked_ncc_shifted_equals_local(with_known, chunked, monkeypatch):
+@pytest.mark.parametrize("with_known, chunked, groups", [(False, False, (0, 1, 0, 1)), (True, False, (0, 1, 0, 1)),
+                                                     (True, True, (0, 1, 0, 1)), (True, False, (0, 0, 0, 1))])
+def test_masked_ncc_shifted_equals_local(with_known, chunked, groups, monkeypatch):
     # hypotheses share templates and patches (one twice on one patch), templates of two weight
     # groups, one a small off-centre box: the shifted layout gives masked_ncc_local's scores,
-    # also when a template's hypotheses are taken a few at a time (the memory bound)
+    # also when a template's hypotheses are taken a few at a time (the memory bound), and for
+    # groups of consecutive channels (a slice of the patches) as well as interleaved ones
     import bevclassic.ncc as ncc
 
     if chunked:
@@ -86,7 +88,7 @@ def test_masked_ncc_shifted_equals_local(with_known, chunked, monkeypatch):
         patches *= known[:, None]
     which = np.array([0, 2, 2, 1, 0, 3, 3, 1])
     template = np.array([1, 0, 2, 1, 1, 2, 0, 0])
-    groups = np.array([0, 1, 0, 1])
+    groups = np.array(groups)
     w = (rng.random((3, 2, s, s)) > 0.3).astype(np.float32) * rng.random((3, 2, s, s)).astype(np.float32)
     w[:, 1] = 0.0
     w[:, 1, 2:9, 10:16] = rng.random((3, 7, 6)) > 0.3

@@ -168,9 +168,16 @@ class PlaceIndex:
 
 def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarray:
     """:meth:`PlaceIndex.heading_profiles` of the places' harmonics ``c`` (P, C, R, H)."""
-    per_k = c.reshape(len(c), -1, c.shape[-1]).transpose(2, 0, 1) @ np.conj(q.coef).reshape(-1, c.shape[-1]).T[..., None]
-    k = np.arange(1, c.shape[-1] + 1)
-    return np.real(per_k[..., 0].T @ np.exp(1j * np.outer(k, yaws)))
+    h = c.shape[-1]
+    # z_k = sum_{c,r} a_place conj(a_query) of each harmonic k as one product over the places'
+    # contiguous rows: a block matrix whose column k holds harmonic k's query coefficients
+    # (a per-harmonic product would run over strided columns, several times slower)
+    qk = np.zeros((math.prod(c.shape[1:-1]), h, h), np.complex64)
+    qk[:, np.arange(h), np.arange(h)] = np.conj(q.coef).reshape(-1, h)
+    z = c.reshape(len(c), -1) @ qk.reshape(-1, h)
+    # Re(z_k e^{i k yaw}) = Re z_k cos(k yaw) - Im z_k sin(k yaw)
+    ang = np.outer(np.arange(1, h + 1), yaws)
+    return np.concatenate([z.real, z.imag], 1) @ np.concatenate([np.cos(ang), -np.sin(ang)])
 
 
 #: the noise of each place descriptor dimension, per channel: per ring (None: not fitted, weight 1,

@@ -804,18 +804,20 @@ class PyramidRetriever:
         sf = F.template_size(resolution, cfg.radius_m)
         span = 2 * t + 1
         size = sf + 2 * t
-        patches, known = [], []
-        patch_of = {}
+        # inactive channels weigh 0 in ``combine``: their NCC is not computed (left 0), nor
+        # their patches copied (each patch's active channels written once, in place)
+        act = np.flatnonzero(active)
+        corner = {}
         e = canvas.extra
         for fi, fj in centres:
-            if (fi, fj) not in patch_of:
-                patch_of[(fi, fj)] = len(patches)
-                r0, c0 = e + fi - t, e + fj - t
-                patches.append(canvas.channels[:, r0:r0 + size, c0:c0 + size])
-                known.append(canvas.valid[r0:r0 + size, c0:c0 + size])
+            corner.setdefault((fi, fj), (e + fi - t, e + fj - t))
+        patch_of = {c: k for k, c in enumerate(corner)}
+        patches = np.empty((len(corner), len(act), size, size), canvas.channels.dtype)
+        known = np.empty((len(corner), size, size), canvas.valid.dtype)
+        for k, (r0, c0) in enumerate(corner.values()):
+            np.take(canvas.channels[:, r0:r0 + size, c0:c0 + size], act, axis=0, out=patches[k])
+            known[k] = canvas.valid[r0:r0 + size, c0:c0 + size]
         yaws_all = np.array([y + o for y in yaws for o in offs], float)
-        patches = np.stack(patches)
-        known = np.stack(known)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         # pairs of one road direction share their headings: each template is made once
         if kernel == "local":
@@ -827,9 +829,7 @@ class PyramidRetriever:
             uniq = yaws_all[first]
         tix = tix.ravel()
         vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
-        # inactive channels weigh 0 in ``combine``: their NCC is not computed (left 0)
-        act = np.flatnonzero(active)
-        patches, groups = patches[:, act], support[1][act]
+        groups = support[1][act]
         vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
