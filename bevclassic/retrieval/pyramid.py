@@ -313,9 +313,10 @@ class PyramidRetriever:
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
-        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only)
+        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 5000 of a
+        #: 25 km^2 map's ~390,000 send the same places to the rescore as 20,000 at a quarter of the cost
         place_phase_weight: float = option(0.5, ge=0.0)
-        place_phase_pool: int = option(20000, ge=1)
+        place_phase_pool: int = option(5000, ge=1)
         #: each place is correlated only at the ``place_headings`` best headings of its
         #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
         place_headings: int = option(2, ge=0)
@@ -338,8 +339,9 @@ class PyramidRetriever:
         #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
-        #: score ranks them for the refine; 0: off
-        place_rescore_pairs: int = option(300, ge=0)
+        #: score ranks them for the refine; 0: off (250: with the descriptor prior the pairs past
+        #: 250 have not held a found query on the tuning towns, eval/results/city_scale_notes.md)
+        place_rescore_pairs: int = option(250, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
