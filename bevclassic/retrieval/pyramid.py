@@ -313,9 +313,10 @@ class PyramidRetriever:
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
-        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only)
+        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 5000 of a
+        #: 25 km^2 map's ~390,000 send the same places to the rescore as 20,000 at a quarter of the cost
         place_phase_weight: float = option(0.5, ge=0.0)
-        place_phase_pool: int = option(20000, ge=1)
+        place_phase_pool: int = option(5000, ge=1)
         #: each place is correlated only at the ``place_headings`` best headings of its
         #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
         place_headings: int = option(2, ge=0)
@@ -340,8 +341,9 @@ class PyramidRetriever:
         #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
-        #: score ranks them for the refine; 0: off
-        place_rescore_pairs: int = option(300, ge=0)
+        #: score ranks them for the refine; 0: off (250: with the descriptor prior the pairs past
+        #: 250 have not held a found query on the tuning towns, eval/results/city_scale_notes.md)
+        place_rescore_pairs: int = option(250, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
@@ -806,18 +808,20 @@ class PyramidRetriever:
         sf = F.template_size(resolution, cfg.radius_m)
         span = 2 * t + 1
         size = sf + 2 * t
-        patches, known = [], []
-        patch_of = {}
+        # inactive channels weigh 0 in ``combine``: their NCC is not computed (left 0), nor
+        # their patches copied (each patch's active channels written once, in place)
+        act = np.flatnonzero(active)
+        corner = {}
         e = canvas.extra
         for fi, fj in centres:
-            if (fi, fj) not in patch_of:
-                patch_of[(fi, fj)] = len(patches)
-                r0, c0 = e + fi - t, e + fj - t
-                patches.append(canvas.channels[:, r0:r0 + size, c0:c0 + size])
-                known.append(canvas.valid[r0:r0 + size, c0:c0 + size])
+            corner.setdefault((fi, fj), (e + fi - t, e + fj - t))
+        patch_of = {c: k for k, c in enumerate(corner)}
+        patches = np.empty((len(corner), len(act), size, size), canvas.channels.dtype)
+        known = np.empty((len(corner), size, size), canvas.valid.dtype)
+        for k, (r0, c0) in enumerate(corner.values()):
+            np.take(canvas.channels[:, r0:r0 + size, c0:c0 + size], act, axis=0, out=patches[k])
+            known[k] = canvas.valid[r0:r0 + size, c0:c0 + size]
         yaws_all = np.array([y + o for y in yaws for o in offs], float)
-        patches = np.stack(patches)
-        known = np.stack(known)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         # pairs of one road direction share their headings: each template is made once
         if kernel == "local":
@@ -829,9 +833,7 @@ class PyramidRetriever:
             uniq = yaws_all[first]
         tix = tix.ravel()
         vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
-        # inactive channels weigh 0 in ``combine``: their NCC is not computed (left 0)
-        act = np.flatnonzero(active)
-        patches, groups = patches[:, act], support[1][act]
+        groups = support[1][act]
         vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
