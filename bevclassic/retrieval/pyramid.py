@@ -611,10 +611,14 @@ class PyramidRetriever:
         # as many places that rank best (coarse score and, with place_prior_weight, descriptor distance)
         wanted = cfg.place_rescore_pairs or cfg.max_pairs
         rank = best.max(1)
-        if cfg.place_prior_weight > 0 and len(dist):
+        # (squared distances a hair below 0 are float32 cancellation; a median of 0, half the
+        # shortlist matching the query exactly, e.g. an empty query on an empty map, ranks nothing)
+        dist = np.maximum(dist, 0.0) if len(dist) else dist
+        med = float(np.median(dist)) if len(dist) else 0.0
+        if cfg.place_prior_weight > 0 and med > 0:
             # the distance over the query's own median: its scale varies by query (observed rings,
             # channels) while the coarse scores' spread does not
-            rank = rank - cfg.place_prior_weight * dist / max(float(np.median(dist)), 1e-12)
+            rank = rank - cfg.place_prior_weight * dist / med
         top = np.argsort(-rank, kind="stable")[:wanted]
         a_b = np.divmod(at[top], span)
         profiles = vol[top, :, a_b[0], a_b[1]]
