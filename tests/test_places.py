@@ -25,7 +25,7 @@ def _lattice_index(rng, n_side=30, stride=8.0, shape=(3, 4, 3)):
     coef = (rng.normal(size=(len(xy),) + shape[:2] + (shape[2] - 1,))
             + 1j * rng.normal(size=(len(xy),) + shape[:2] + (shape[2] - 1,))).astype(np.complex64)
     zeros = np.zeros(shape, np.float32)
-    return P.PlaceIndex(xy, desc, zeros, zeros + 1, np.arange(shape[0]), coef)
+    return P.PlaceIndex(xy, desc, zeros, zeros + 1, np.arange(shape[0]), coef, zeros + 1)
 
 
 def _query(rng, pi, rings):

@@ -55,11 +55,11 @@ class PlaceIndex:
         z-scored per dimension and scaled by the square root of the channel weight
     mean, std : (C, R, H+1) float32 statistics used to z-score
     channels : (C,) int, the retriever channels described
-    coef : (N, C, R, H) complex64 or None, the harmonics 1..H themselves (their phases give
+    coef : (N, C, R, H) complex64, the harmonics 1..H themselves (their phases give
         the heading), divided by the ``std`` of their magnitudes and scaled like ``desc``
     scale : (C, R, H+1) float32, the factor each z-scored dimension was multiplied by (the
         square root of its weight; 0: a dimension not described, e.g. a marking channel's outer
-        rings); a query is described with it (None only in hand-made indexes never queried so)
+        rings); a query is described with it
     """
 
     xy: np.ndarray
@@ -67,8 +67,8 @@ class PlaceIndex:
     mean: np.ndarray
     std: np.ndarray
     channels: np.ndarray
-    coef: np.ndarray | None = None
-    scale: np.ndarray | None = None
+    coef: np.ndarray
+    scale: np.ndarray
     _cache: dict = field(default_factory=dict, repr=False)
 
     def inside(self, window) -> "PlaceIndex":
@@ -77,7 +77,7 @@ class PlaceIndex:
         if m.all():
             return self
         return PlaceIndex(self.xy[m], self.desc[m], self.mean, self.std, self.channels,
-                          None if self.coef is None else self.coef[m], self.scale)
+                          self.coef[m], self.scale)
 
     def best(self, q: "QueryDescriptor", n: int, block_m: float, *, phase_weight: float = 0.0,
              pool: int = 0, with_distances: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
@@ -95,7 +95,7 @@ class PlaceIndex:
         d2 = self.distances(q.mag, q.rings)
         m = len(d2)
         part = np.arange(m)
-        if phase_weight > 0 and self.coef is not None and pool > 0 and m > 0:
+        if phase_weight > 0 and pool > 0 and m > 0:
             if pool < m:
                 part = np.argpartition(d2, pool - 1)[:pool]
             d2 = d2[part] + phase_weight * self.phase_distances(q, part)
@@ -152,8 +152,6 @@ class PlaceIndex:
         return self._cache[key]
 
     def arrays(self) -> dict[str, np.ndarray]:
-        if self.coef is None or self.scale is None:
-            raise ValueError("a place index is saved with its phases (coef) and its dimensions' scale")
         return {"places_xy": self.xy, "places_desc": self.desc, "places_mean": self.mean,
                 "places_std": self.std, "places_channels": self.channels, "places_coef": self.coef,
                 "places_scale": self.scale}
@@ -383,8 +381,6 @@ def query_descriptor(q: F.QueryPyramid, places: PlaceIndex, specs, *, radius_m: 
     ok = cover >= min_coverage
     n_ok = int(np.argmin(ok)) if not ok.all() else rings
     a = coef[places.channels]
-    if places.scale is None:
-        raise ValueError("this place index has no dimension scale: build it with build_places")
     w = places.scale
     mag = ((np.abs(a) - places.mean) / places.std * w).astype(np.float32)
     c = (a[..., 1:] / places.std[..., 1:] * w[..., 1:]).astype(np.complex64)

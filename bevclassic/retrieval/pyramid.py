@@ -580,7 +580,7 @@ class PyramidRetriever:
         chosen = index.places.xy[shortlist]
         yaws = C.yaw_grid(cfg.coarse_rotations)
         heads = None
-        if cfg.place_headings > 0 and index.places.coef is not None:
+        if cfg.place_headings > 0:
             heads = P.heading_indices(index.places.heading_profiles(qd, shortlist, yaws), cfg.place_headings,
                                       cfg.place_heading_spread)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
