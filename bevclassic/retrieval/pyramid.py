@@ -830,7 +830,10 @@ class PyramidRetriever:
             _, first, tix = np.unique(np.round(yaws_all, 9), return_index=True, return_inverse=True)
             uniq = yaws_all[first]
         tix = tix.ravel()
-        vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
+        if kernel == "local":
+            vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
+        else:
+            vals, wts = self._half_turn_templates(q, uniq, resolution=resolution, size=sf)
         groups = support[1][act]
         vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
@@ -851,6 +854,37 @@ class PyramidRetriever:
                                                  template=pairs[:, 1])
                 score[sel] = combine(ncc, weights, active)[back.ravel()]
         return score.reshape(len(centres), len(offs), span, span)
+
+    def _half_turn_templates(self, q, yaws, *, resolution, size):
+        """:func:`~bevclassic.retrieval._features.templates` at ``yaws``, where two headings lie
+        180 deg apart rendered once: the template disc is centred, so the other is the first turned
+        by 180 deg (equal up to the rotation's rounding, ~1e-7; the place search's pairs often come
+        as a road's two directions)."""
+        y = np.asarray(yaws, float)
+        first = {}
+        for i, k in enumerate(np.round(np.mod(y, 2 * np.pi), 9).tolist()):
+            first.setdefault(k, i)
+        source = np.full(len(y), -1)  # the rendered template each heading is turned from (-1: itself)
+        rendered = []
+        for i, k in enumerate(np.round(np.mod(y + np.pi, 2 * np.pi), 9).tolist()):
+            if source[i] >= 0:
+                continue
+            rendered.append(i)
+            j = first.get(k, -1)
+            if j > i and source[j] < 0:
+                source[j] = i
+        vals_r, wts_r = F.templates(q, y[rendered], resolution=resolution, size=size, radius_m=self.config.radius_m)
+        if len(rendered) == len(y):
+            return vals_r, wts_r
+        row = np.empty(len(y), np.intp)
+        row[rendered] = np.arange(len(rendered))
+        turned = np.flatnonzero(source >= 0)
+        vals = np.empty((len(y),) + vals_r.shape[1:], vals_r.dtype)
+        wts = np.empty((len(y),) + wts_r.shape[1:], wts_r.dtype)
+        vals[rendered], wts[rendered] = vals_r, wts_r
+        vals[turned] = vals_r[row[source[turned]]][..., ::-1, ::-1]
+        wts[turned] = wts_r[row[source[turned]]][..., ::-1, ::-1]
+        return vals, wts
 
     @staticmethod
     def _local_peaks(score, pos: C.Positions, centres, yaws, offs, t: int, step: float):
