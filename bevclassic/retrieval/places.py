@@ -201,9 +201,14 @@ PLACE_NOISE: dict[str, tuple] = {
 }
 
 
+def _noise_lists(table) -> dict[str, list | None]:
+    """A noise table as plain lists (a config value), channel and ring ``None`` kept."""
+    return {k: None if v is None else [None if r is None else list(r) for r in v] for k, v in table.items()}
+
+
 def default_place_noise() -> dict[str, list]:
     """A copy of :data:`PLACE_NOISE` as plain lists (a config option's default)."""
-    return {k: [None if r is None else list(r) for r in v] for k, v in PLACE_NOISE.items()}
+    return _noise_lists(PLACE_NOISE)
 
 
 def channel_key(name: str) -> tuple[bool, tuple[str, ...]]:
@@ -223,11 +228,7 @@ def resolve_noise(noise, channels) -> dict[str, list]:
         raise ValueError(f"place_noise must be a mapping of channel -> rings, got {noise!r}")
     if not noise:
         return {}
-
-    def lists(table):
-        return {k: None if v is None else [None if r is None else list(r) for r in v] for k, v in table.items()}
-
-    given = {channel_key(k): v for k, v in lists(noise).items()}
+    given = {channel_key(k): v for k, v in _noise_lists(noise).items()}
     if len(given) < len(noise):
         raise ValueError(f"place_noise names one channel twice: {sorted(noise)}")
     default = {channel_key(k): v for k, v in default_place_noise().items()}
@@ -245,10 +246,8 @@ def resolve_noise(noise, channels) -> dict[str, list]:
 
 
 def check_noise(noise, rings: int, harmonics: int) -> None:
-    """Raise ValueError unless every entry of ``noise`` (channel -> per ring None or
-    ``harmonics + 1`` numbers >= 0) has ``rings`` rings."""
-    if not isinstance(noise, dict):
-        raise ValueError(f"place_noise must be a mapping of channel -> rings, got {noise!r}")
+    """Raise ValueError unless every entry of a :func:`resolve_noise` table (channel -> per ring
+    None or ``harmonics + 1`` numbers >= 0) has ``rings`` rings."""
     for name, per_ring in noise.items():
         if per_ring is None:
             continue  # no fitted noise for this channel

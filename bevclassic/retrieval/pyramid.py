@@ -359,10 +359,7 @@ class PyramidRetriever:
                 raise ValueError("place_harmonics 0 needs place_headings 0 and place_phase_weight 0")
             if self.place_marking_rings > self.place_rings:
                 raise ValueError(f"place_marking_rings must not exceed place_rings ({self.place_rings})")
-            try:
-                described = [k for k, w in self.channels.items() if float(w) > 0]
-            except (TypeError, ValueError, AttributeError):
-                described = []  # a malformed channels mapping: parse_channels says what is wrong
+            described = [s.name for s in F.parse_channels(self.channels, where="retriever[pyramid].channels")]
             self.place_noise = P.resolve_noise(self.place_noise, described)
             P.check_noise(self.place_noise, self.place_rings, self.place_harmonics)
             for name in ("place_rings", "place_candidates"):
@@ -375,8 +372,6 @@ class PyramidRetriever:
             for name in ("place_rescore_m", "place_refine_search_m"):
                 if getattr(self, name) > reach:
                     raise ValueError(f"{name} must not exceed the fine level's search")
-            if not (math.isfinite(self.place_prior_weight) and self.place_prior_weight >= 0):
-                raise ValueError(f"place_prior_weight must be finite and >= 0, got {self.place_prior_weight}")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.coarse_rotations < 4:
