@@ -265,6 +265,26 @@ def test_rescored_place_pairs_are_refined_within_their_own_reach():
         assert math.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0
 
 
+def test_rescored_pairs_below_the_refine_ratio_are_not_searched():
+    # after the rescore the refine searches only the pairs whose 2 m NCC is at least
+    # place_refine_min_ratio of the best; the others are scored at their pose (the answer stays)
+    town = toy_town(seed=3, size_m=400.0)
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    pose = Pose2D(203.0, 196.0, 0.7)
+    q = render_query(town, pose, EgoFrame((200, 200), 0.5))
+    out = {}
+    for ratio in (0.0, 0.9):
+        r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_refine_min_ratio=ratio))
+        res = r.retrieve(q, r.view(r.prepare_map(town), grid))
+        d = res.debug
+        out[ratio] = (d["searched_pairs"], d["pairs"], res)
+        assert math.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0
+    assert out[0.0][0] == out[0.0][1]
+    assert out[0.9][0] < out[0.9][1] == out[0.0][1]
+    with pytest.raises(ValueError, match="place_refine_min_ratio"):
+        PyramidRetriever.Config(place_refine_min_ratio=1.0)
+
+
 def _town_places(town, **opts):
     r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, **opts))
     return r, r.prepare_map(town)

@@ -18,7 +18,8 @@
    masked NCC of :mod:`~bevclassic.retrieval.correlation` over +-``fine_search_m``
    and +-``fine_span_deg`` around it, as direct sums (small matrix products: only
    a few offsets per template); sub-pixel and sub-step peaks by parabola. Pairs whose
-   coarse score is below ``fine_min_coarse_ratio`` of the best pair's are only scored at
+   coarse score is below ``fine_min_coarse_ratio`` of the best pair's (the place search's
+   rescored pairs: 2 m NCC below ``place_refine_min_ratio`` of the best) are only scored at
    their coarse pose and heading (no search): their cells keep a fine-scale score, so the
    margin means what it meant, at a fraction of the cost.
 4. **Re-rank** (default 1 m/px): the best ``final_places`` distinct places of step 3
@@ -260,7 +261,7 @@ class PyramidRetriever:
         #: pairs whose coarse score is below this fraction of the best pair's are not searched:
         #: they are scored at their coarse pose only (which keeps their cells' fine scores,
         #: and so the margin, on the refined scale); 0: every pair is searched. After the place
-        #: search's rescore the pairs' scores are its 2 m NCC, so the ratio applies to those
+        #: search's rescore the pairs' scores are its 2 m NCC: ``place_refine_min_ratio`` applies
         fine_min_coarse_ratio: float = option(0.7, ge=0.0, lt=1.0)
         #: re-rank stage: the best ``final_places`` refined hypotheses that are distinct
         #: places (``final_separation_m`` apart or ``heading_separation_deg`` turned) are
@@ -349,6 +350,11 @@ class PyramidRetriever:
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
         place_refine_search_m: float = option(4.0, ge=0.0)
+        #: ``fine_min_coarse_ratio`` of the rescored pairs: their 2 m NCC scores lie closer together
+        #: than coarse scores (0.7 searched ~20 pairs, the window's coarse scores ~8), and a pair
+        #: below 0.9 of the best has not held a found query on the tuning towns
+        #: (eval/results/city_scale_notes.md, "Session 11, speed11")
+        place_refine_min_ratio: float = option(0.9, ge=0.0, lt=1.0)
 
         def __post_init__(self):
             check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
@@ -406,7 +412,8 @@ class PyramidRetriever:
         "supersample", "marking_margin_m", "min_valid_fraction", "min_channel_area_m2", "max_candidates",
         "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
         "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
-        "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_prior_weight"})
+        "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_prior_weight",
+        "place_refine_min_ratio"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -671,8 +678,9 @@ class PyramidRetriever:
         yaws = [p[3] for p in pairs]
         # pairs are sorted by coarse score: the searched ones are a prefix
         searched = len(pairs)
+        ratio = cfg.place_refine_min_ratio if rescored else cfg.fine_min_coarse_ratio
         if pairs and pairs[0][0] > 0:
-            searched = sum(p[0] >= cfg.fine_min_coarse_ratio * pairs[0][0] for p in pairs)
+            searched = sum(p[0] >= ratio * pairs[0][0] for p in pairs)
         reaches = [cfg.fine_wide_search_m if i < cfg.fine_wide_pairs else search_m for i in range(searched)]
         fine = self._search_hypotheses(qf, index.fine, pf, centres[:searched], yaws[:searched], reaches, weights,
                                        active, support, resolution=cfg.fine_resolution, span_deg=cfg.fine_span_deg,
