@@ -205,18 +205,20 @@ def test_rescored_place_pairs_start_the_refine_at_the_fine_pose():
         assert math.hypot(res_on.best.pose.x - pose.x, res_on.best.pose.y - pose.y) < 1.0
 
 
-def test_half_turn_templates_are_the_rendered_ones():
-    # the rescore renders one of two headings 180 deg apart and turns it for the other: the same
-    # templates as rendering every heading, in the headings' order, to the rotation's rounding
+def test_turned_templates_are_the_rendered_ones():
+    # the rescore renders one of headings 90, 180 or 270 deg apart and turns it for the others: the
+    # same templates as rendering every heading, in the headings' order, to the rotation's rounding
     town = toy_town(seed=3, size_m=400.0)
     r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0))
     q = render_query(town, Pose2D(203.0, 196.0, 0.7), EgoFrame((200, 200), 0.5))
     (qf,) = F.query_pyramid(q, r.specs, edge_sigma_m=r.config.edge_sigma_m,
                             resolutions=[r.config.fine_resolution / r.config.supersample])
     size = F.template_size(r.config.fine_resolution, r.config.radius_m)
-    yaws = np.array([0.3, 1.0, 0.3 + np.pi, -2.0, 1.0 - np.pi, 2.5, 0.3 - np.pi + 2 * np.pi])
+    h = np.pi / 2
+    yaws = np.array([0.3, 1.0, 0.3 + np.pi, -2.0, 1.0 - np.pi, 2.5, 0.3 - np.pi + 2 * np.pi, 0.3 + h, 1.0 - h,
+                     -2.0 + 3 * h, 0.0, h, 2 * h, -h])
     want = F.templates(qf, yaws, resolution=r.config.fine_resolution, size=size, radius_m=r.config.radius_m)
-    got = r._half_turn_templates(qf, yaws, resolution=r.config.fine_resolution, size=size)
+    got = r._turned_templates(qf, yaws, resolution=r.config.fine_resolution, size=size)
     for a, b in zip(got, want):
         assert a.shape == b.shape and np.abs(b).max() > 0.1
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)

@@ -571,11 +571,13 @@ class PyramidRetriever:
         (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); ``place_rescore_pairs`` pairs of
         the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
         cfg = self.config
-        surface = np.full(pc.shape, -np.inf, np.float32)
+        # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
+        # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas)
+        surface = np.full(pc.shape, -np.inf, np.float32) if cfg.place_rescore_pairs == 0 else None
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
-            return [], surface, C.cell_pool(surface, pc)
+            return [], surface, np.full(pc.grid.shape, -np.inf)
         shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
                                             phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
                                             with_distances=True)
@@ -587,7 +589,7 @@ class PyramidRetriever:
                                       cfg.place_heading_spread)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = support
-        vals, wts = F.templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc, radius_m=cfg.radius_m)
+        vals, wts = self._turned_templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc)
         vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.coarse_resolution)
         q = _matched_templates(vals, wts, weights, active, groups)
         t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
@@ -601,11 +603,16 @@ class PyramidRetriever:
         off = np.arange(span) - t
         rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
         cols = (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)
-        np.maximum.at(surface, (rows, cols), best)
+        if surface is not None:
+            np.maximum.at(surface, (rows, cols), best)
         # the surface is -inf away from the places: each cell's maximum is that of the place scores
-        # inside it, without pooling the whole map's surface
+        # inside it, without pooling the whole map's surface; a place whose offsets all lie in one
+        # cell (nearly all: cells are far larger than +-place_search_m) gives it its best score
         coarse_cells = np.full(pc.grid.shape, -np.inf)
-        np.maximum.at(coarse_cells, (pc.cell_rows[rows], pc.cell_cols[cols]), best)
+        cr, cc = pc.cell_rows[rows], pc.cell_cols[cols]
+        one = (cr == cr[:, :1]).all(1) & (cc == cc[:, :1]).all(1)
+        np.maximum.at(coarse_cells, (cr[one, 0], cc[one, 0]), best[one].max(1))
+        np.maximum.at(coarse_cells, (cr[~one], cc[~one]), best[~one])
         at = best.argmax(1)
         sep = math.radians(cfg.heading_separation_deg)
         pairs = []
@@ -842,7 +849,7 @@ class PyramidRetriever:
         if kernel == "local":
             vals, wts = F.templates(q, uniq, resolution=resolution, size=sf, radius_m=cfg.radius_m)
         else:
-            vals, wts = self._half_turn_templates(q, uniq, resolution=resolution, size=sf)
+            vals, wts = self._turned_templates(q, uniq, resolution=resolution, size=sf)
         groups = support[1][act]
         vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
@@ -864,35 +871,34 @@ class PyramidRetriever:
                 score[sel] = combine(ncc, weights, active)[back.ravel()]
         return score.reshape(len(centres), len(offs), span, span)
 
-    def _half_turn_templates(self, q, yaws, *, resolution, size):
-        """:func:`~bevclassic.retrieval._features.templates` at ``yaws``, where two headings lie
-        180 deg apart rendered once: the template disc is centred, so the other is the first turned
-        by 180 deg (equal up to the rotation's rounding, ~1e-7; the place search's pairs often come
-        as a road's two directions)."""
-        y = np.asarray(yaws, float)
+    def _turned_templates(self, q, yaws, *, resolution, size):
+        """:func:`~bevclassic.retrieval._features.templates` at ``yaws``, where headings 90, 180 or
+        270 deg apart are rendered once: the template is square with the ego origin at its centre
+        (an even side) and disc-supported, so ``np.rot90`` of one by ``k`` is the heading ``k x 90
+        deg`` further on (equal up to the rotation's rounding, ~1e-7; the place search's pairs often
+        come as a road's two directions, or a junction's four)."""
+        y = np.mod(np.asarray(yaws, float), 2 * np.pi)
+        quarter = np.pi / 2
+        # the heading's remainder modulo 90 deg names its family, the quotient its turn
+        rest = np.round(np.mod(y, quarter), 9)
+        turn = np.rint((y - np.mod(y, quarter)) / quarter).astype(int) % 4
         first = {}
-        for i, k in enumerate(np.round(np.mod(y, 2 * np.pi), 9).tolist()):
-            first.setdefault(k, i)
-        source = np.full(len(y), -1)  # the rendered template each heading is turned from (-1: itself)
-        rendered = []
-        for i, k in enumerate(np.round(np.mod(y + np.pi, 2 * np.pi), 9).tolist()):
-            if source[i] >= 0:
-                continue
-            rendered.append(i)
-            j = first.get(k, -1)
-            if j > i and source[j] < 0:
-                source[j] = i
+        source = np.empty(len(y), np.intp)  # the rendered heading each one is turned from
+        for i, key in enumerate(rest.tolist()):
+            source[i] = first.setdefault(key, i)
+        rendered = np.flatnonzero(source == np.arange(len(y)))
         vals_r, wts_r = F.templates(q, y[rendered], resolution=resolution, size=size, radius_m=self.config.radius_m)
         if len(rendered) == len(y):
             return vals_r, wts_r
         row = np.empty(len(y), np.intp)
         row[rendered] = np.arange(len(rendered))
-        turned = np.flatnonzero(source >= 0)
         vals = np.empty((len(y),) + vals_r.shape[1:], vals_r.dtype)
         wts = np.empty((len(y),) + wts_r.shape[1:], wts_r.dtype)
         vals[rendered], wts[rendered] = vals_r, wts_r
-        vals[turned] = vals_r[row[source[turned]]][..., ::-1, ::-1]
-        wts[turned] = wts_r[row[source[turned]]][..., ::-1, ::-1]
+        for i in np.flatnonzero(source != np.arange(len(y))).tolist():
+            k = int(turn[i] - turn[source[i]]) % 4
+            vals[i] = np.rot90(vals_r[row[source[i]]], k, axes=(-2, -1))
+            wts[i] = np.rot90(wts_r[row[source[i]]], k, axes=(-2, -1))
         return vals, wts
 
     @staticmethod
