@@ -216,7 +216,7 @@ def test_turned_templates_are_the_rendered_ones():
     size = F.template_size(r.config.fine_resolution, r.config.radius_m)
     h = np.pi / 2
     yaws = np.array([0.3, 1.0, 0.3 + np.pi, -2.0, 1.0 - np.pi, 2.5, 0.3 - np.pi + 2 * np.pi, 0.3 + h, 1.0 - h,
-                     -2.0 + 3 * h, 0.0, h, 2 * h, -h])
+                     -2.0 + 3 * h, 0.0, h, 2 * h, -h, 1.0 + 2 * np.pi])
     want = F.templates(qf, yaws, resolution=r.config.fine_resolution, size=size, radius_m=r.config.radius_m)
     got = r._turned_templates(qf, yaws, resolution=r.config.fine_resolution, size=size)
     for a, b in zip(got, want):

@@ -455,9 +455,14 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
                           writeable=True)
         for j in need:
             view[j] = t[j % r_n, c, box[0], box[1]][None, None]
-    for h0 in np.unique(start):
-        p, g = np.nonzero(start == h0)
-        once, again = np.unique(p, return_inverse=True)  # both modes of a place may be one
+    # the runs grouped by first heading in one sort (places ascending within a group)
+    by_run = out.reshape(len(corners), -1, run, o)
+    order = np.argsort(start.ravel(), kind="stable")
+    firsts, counts = np.unique(start.ravel()[order], return_counts=True)
+    for h0, lo, n in zip(firsts.tolist(), (np.cumsum(counts) - counts).tolist(), counts.tolist()):
+        p, g = np.divmod(order[lo:lo + n], start.shape[1])
+        new = np.r_[True, p[1:] != p[:-1]]  # both modes of a place may be one
+        once, again = p[new], np.cumsum(new) - 1
         scores = (rows[once] @ bank[h0:h0 + run].reshape(run * o, -1).T).reshape(len(once), run, o)
-        out[p[:, None], g[:, None] * run + np.arange(run)] = scores[again.ravel()]
+        by_run[p, g] = scores[again] if len(once) < n else scores
     return out.reshape(len(corners), heads.shape[1], span, span)

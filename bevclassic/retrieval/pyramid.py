@@ -895,10 +895,12 @@ class PyramidRetriever:
         vals = np.empty((len(y),) + vals_r.shape[1:], vals_r.dtype)
         wts = np.empty((len(y),) + wts_r.shape[1:], wts_r.dtype)
         vals[rendered], wts[rendered] = vals_r, wts_r
-        for i in np.flatnonzero(source != np.arange(len(y))).tolist():
-            k = int(turn[i] - turn[source[i]]) % 4
-            vals[i] = np.rot90(vals_r[row[source[i]]], k, axes=(-2, -1))
-            wts[i] = np.rot90(wts_r[row[source[i]]], k, axes=(-2, -1))
+        k = (turn - turn[source]) % 4  # 0: the heading itself again (a full turn on)
+        for quarters in range(4):  # one turn of every template it applies to
+            i = np.flatnonzero((source != np.arange(len(y))) & (k == quarters))
+            if len(i):
+                vals[i] = np.rot90(vals_r[row[source[i]]], quarters, axes=(-2, -1))
+                wts[i] = np.rot90(wts_r[row[source[i]]], quarters, axes=(-2, -1))
         return vals, wts
 
     @staticmethod
