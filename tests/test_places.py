@@ -269,7 +269,7 @@ def test_rescored_place_pairs_are_refined_within_their_own_reach():
 
 def test_rescored_pairs_below_the_refine_ratio_are_not_searched():
     # after the rescore the refine searches only the pairs whose 2 m NCC is at least
-    # place_refine_min_ratio of the best; the others are scored at their pose (the answer stays)
+    # place_refine_min_ratio of the best; the others keep their rescore (the answer stays)
     town = toy_town(seed=3, size_m=400.0)
     grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
     pose = Pose2D(203.0, 196.0, 0.7)
@@ -283,6 +283,12 @@ def test_rescored_pairs_below_the_refine_ratio_are_not_searched():
         assert math.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0
     assert out[0.0][0] == out[0.0][1]
     assert out[0.9][0] < out[0.9][1] == out[0.0][1]
+    # the pairs not searched keep their rescored pose (and score)
+    d = out[0.9][2].debug
+    rest = d["fine_hypotheses"][d["searched_pairs"]:]
+    assert len(rest) == d["pairs"] - d["searched_pairs"]
+    for h, p in zip(rest, d["pair_poses"][d["searched_pairs"]:]):
+        assert (h[2], h[3], h[4]) == pytest.approx(p, abs=1e-6)
     with pytest.raises(ValueError, match="place_refine_min_ratio"):
         PyramidRetriever.Config(place_refine_min_ratio=1.0)
 

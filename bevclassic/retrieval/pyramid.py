@@ -18,10 +18,11 @@
    masked NCC of :mod:`~bevclassic.retrieval.correlation` over +-``fine_search_m``
    and +-``fine_span_deg`` around it, as direct sums (small matrix products: only
    a few offsets per template); sub-pixel and sub-step peaks by parabola. Pairs whose
-   coarse score is below ``fine_min_coarse_ratio`` of the best pair's (the place search's
-   rescored pairs: 2 m NCC below ``place_refine_min_ratio`` of the best) are only scored at
-   their coarse pose and heading (no search): their cells keep a fine-scale score, so the
-   margin means what it meant, at a fraction of the cost.
+   coarse score is below ``fine_min_coarse_ratio`` of the best pair's are only scored at
+   their coarse pose and heading (no search; the place search's rescored pairs below
+   ``place_refine_min_ratio`` of the best 2 m NCC keep that score at their rescored pose):
+   their cells keep a fine-scale score, so the margin means what it meant, at a fraction of
+   the cost.
 4. **Re-rank** (default 1 m/px): the best ``final_places`` distinct places of step 3
    are searched again over +-``final_search_m`` and +-``final_span_deg`` in 1 deg
    steps and ranked by that score. At 2 m / 2.5 deg the lattice still decides between
@@ -314,10 +315,11 @@ class PyramidRetriever:
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
-        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 5000 of a
-        #: 25 km^2 map's ~390,000 send the same places to the rescore as 20,000 at a quarter of the cost
+        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 2000 of a
+        #: 25 km^2 map's ~390,000 shortlist 716-800 of the 800 places 20,000 do and kept every R@1m
+        #: outcome of the tuning towns, 1000 did not (eval/results/city_scale_notes.md)
         place_phase_weight: float = option(0.5, ge=0.0)
-        place_phase_pool: int = option(5000, ge=1)
+        place_phase_pool: int = option(2000, ge=1)
         #: each place is correlated only at the ``place_headings`` best headings of its
         #: harmonics' phases and ``place_heading_spread`` coarse steps either side (0: every heading)
         place_headings: int = option(2, ge=0)
@@ -351,9 +353,9 @@ class PyramidRetriever:
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
         place_refine_search_m: float = option(4.0, ge=0.0)
         #: ``fine_min_coarse_ratio`` of the rescored pairs: their 2 m NCC scores lie closer together
-        #: than coarse scores (0.7 searched ~20 pairs, the window's coarse scores ~8), and a pair
-        #: below 0.9 of the best has not held a found query on the tuning towns
-        #: (eval/results/city_scale_notes.md, "Session 11, speed11")
+        #: than coarse scores (0.7 searched ~20 pairs), and a pair below 0.9 of the best has not held
+        #: a found query on the tuning towns (eval/results/city_scale_notes.md, "Session 11,
+        #: speed11"); the pairs not searched keep their rescore score and pose
         place_refine_min_ratio: float = option(0.9, ge=0.0, lt=1.0)
 
         def __post_init__(self):
@@ -692,7 +694,13 @@ class PyramidRetriever:
         fine = self._search_hypotheses(qf, index.fine, pf, centres[:searched], yaws[:searched], reaches, weights,
                                        active, support, resolution=cfg.fine_resolution, span_deg=cfg.fine_span_deg,
                                        step_deg=cfg.fine_step_deg)
-        if searched < len(pairs):
+        if searched < len(pairs) and rescored:
+            # the rescore's 2 m NCC at the pair's own best pose is already its fine-scale score
+            rest = pairs[searched:]
+            xy = pc.world([p[1] for p in rest], [p[2] for p in rest])
+            cl = pf.grid.cells_of(xy, clip=True)
+            fine += [(p[0], (int(c[0]), int(c[1])), float(x), float(y), p[3]) for p, c, (x, y) in zip(rest, cl, xy)]
+        elif searched < len(pairs):
             fine += self._local_search(qf, index.fine, pf, centres[searched:], yaws[searched:], weights, active,
                                        support, resolution=cfg.fine_resolution, search_m=0.0, span_deg=0.0,
                                        step_deg=cfg.fine_step_deg)
