@@ -33,7 +33,7 @@ __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "lo
            "cache_dir", "MapIndexStore"]
 
 #: bump whenever the arrays an index holds, or how they are computed, change
-INDEX_VERSION = 5
+INDEX_VERSION = 4
 _FORMAT = "bevclassic-map-index"
 
 

@@ -11,8 +11,7 @@ places; variants alternate query by query) and the places' memory.
 
 A variant is ``NAME=JSON`` with any of: ``rings``, ``harmonics``, ``marking_rings``, ``noise``
 ({}: unweighted), ``noise_floor``, ``weights`` (build; nested lists broadcast to channels x rings
-x harmonics, instead of the noise weights), ``z_clip`` (build; the clip of the z-scores,
-default ``places.PLACE_Z_CLIP``, ``Infinity``: none), ``phase_weight``, ``pool``, ``candidates``,
+x harmonics, instead of the noise weights), ``phase_weight``, ``pool``, ``candidates``,
 ``min_coverage`` (query); unset ones are ``PyramidRetriever.Config``'s place options
 (``place_marking_rings``, ``place_noise``, ...). ``old={"marking_rings": 0, "noise": {}}`` is the
 descriptor before session 9.
@@ -38,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-BUILD = ("rings", "harmonics", "marking_rings", "noise", "noise_floor", "weights", "z_clip")
+BUILD = ("rings", "harmonics", "marking_rings", "noise", "noise_floor", "weights")
 QUERY = ("phase_weight", "pool", "candidates", "min_coverage")
 
 
@@ -59,7 +58,7 @@ def _settings(cfg, v: dict, specs) -> tuple[dict, dict]:
     from bevclassic.retrieval import places as P
 
     b = {"rings": cfg.place_rings, "harmonics": cfg.place_harmonics, "marking_rings": cfg.place_marking_rings,
-         "noise": cfg.place_noise, "noise_floor": cfg.place_noise_floor, "z_clip": P.PLACE_Z_CLIP}
+         "noise": cfg.place_noise, "noise_floor": cfg.place_noise_floor}
     b.update({k: v[k] for k in BUILD if k in v})
     if "weights" not in v:
         try:

@@ -10,7 +10,7 @@ import pytest
 
 from bevclassic.geometry import EgoFrame, Pose2D
 from bevclassic.grid import SearchGrid
-from bevclassic.raster import BEVRaster, render_query
+from bevclassic.raster import render_query
 from bevclassic.retrieval import _features as F
 from bevclassic.retrieval import places as P
 from bevclassic.retrieval.pyramid import PyramidRetriever
@@ -410,45 +410,3 @@ def test_a_partial_noise_table_changes_its_channels_only():
     others = [i for i in range(len(w0)) if i not in carpark]
     np.testing.assert_array_equal(w1[others], w0[others])
     assert w1[carpark].max() < w0[carpark].max()
-
-
-def test_clipped_z_scores_keep_a_false_crossing_from_pushing_the_truth_out():
-    # perception paints a 10 m crossing under the car where the map has none: the rare channel's
-    # z-score (mostly ~0, a long tail) then dominates the distance unless it is clipped; clipped
-    # (places and query alike, PLACE_Z_CLIP) the truth's block stays at the top of the shortlist
-    town = toy_town(seed=3, size_m=400.0)
-    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0))
-    cfg = r.config
-    sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
-    canvas = F.map_canvas(town, town.frame.bounds, r.specs, resolution=cfg.coarse_resolution, pad=sc // 2 + 1,
-                          edge_sigma_m=cfg.coarse_edge_sigma_m)
-    kw = dict(radius_m=cfg.radius_m, rings=cfg.place_rings, harmonics=cfg.place_harmonics,
-              stride_m=cfg.place_stride_m, map_bounds=town.frame.bounds, marking_rings=cfg.place_marking_rings,
-              weights=P.noise_weights(r.specs, cfg.place_noise, cfg.place_noise_floor, cfg.place_rings,
-                                      cfg.place_harmonics, True))
-    clipped, plain = P.build_places(canvas, r.specs, **kw), P.build_places(canvas, r.specs, z_clip=math.inf, **kw)
-    assert np.isinf(plain.clip).all() and np.isfinite(clipped.clip).any()
-    z = clipped.desc / np.where(clipped.scale > 0, clipped.scale, 1)
-    assert (np.abs(z) <= clipped.clip * (1 + 1e-6)).all()
-    assert np.abs(z).max() < np.abs(plain.desc / np.where(plain.scale > 0, plain.scale, 1)).max()
-    # the clip is part of the index: a round trip keeps it, an index without it is refused
-    np.testing.assert_array_equal(P.PlaceIndex.from_arrays(clipped.arrays()).clip, clipped.clip)
-    with pytest.raises(KeyError, match="places_clip"):
-        P.PlaceIndex.from_arrays({k: v for k, v in clipped.arrays().items() if k != "places_clip"})
-    k = town.classes.index("ped_crossing")
-    ranks = {"clipped": [], "plain": []}
-    for pose in (Pose2D(203.0, 196.0, 0.7), Pose2D(80.0, 90.0, 1.2), Pose2D(250.0, 320.0, -0.4)):
-        q = render_query(town, pose, EgoFrame((200, 200), 0.5))
-        layers = q.layers.copy()
-        layers[k, 90:110, 90:110] = 1.0
-        (qc,) = F.query_pyramid(BEVRaster(layers, q.classes, q.frame, q.valid), r.specs,
-                                edge_sigma_m=cfg.coarse_edge_sigma_m, resolutions=[cfg.coarse_resolution])
-        for pi in (clipped, plain):
-            qd = P.query_descriptor(qc, pi, r.specs, radius_m=cfg.radius_m, min_coverage=cfg.place_min_coverage)
-            if pi is clipped:  # the query is clipped like the places
-                assert (np.abs(qd.mag) <= pi.scale * pi.clip * (1 + 1e-6)).all()
-            best = pi.best(qd, 100, cfg.place_separation_m, phase_weight=cfg.place_phase_weight,
-                           pool=cfg.place_phase_pool)
-            near = np.hypot(*(pi.xy[best] - [pose.x, pose.y]).T) <= 12.0
-            ranks["clipped" if pi is clipped else "plain"].append(int(np.flatnonzero(near)[0]) if near.any() else 100)
-    assert max(ranks["clipped"]) <= 1 and min(ranks["plain"]) >= 4, ranks

@@ -60,8 +60,6 @@ class PlaceIndex:
     scale : (C, R, H+1) float32, the factor each z-scored dimension was multiplied by (the
         square root of its weight; 0: a dimension not described, e.g. a marking channel's outer
         rings); a query is described with it
-    clip : (C, R, H+1) float32, each z-score was clipped to +-``clip`` before the scale (inf: not
-        clipped); a query is clipped alike
     """
 
     xy: np.ndarray
@@ -71,7 +69,6 @@ class PlaceIndex:
     channels: np.ndarray
     coef: np.ndarray
     scale: np.ndarray
-    clip: np.ndarray | float = math.inf
     _cache: dict = field(default_factory=dict, repr=False)
 
     def inside(self, window) -> "PlaceIndex":
@@ -80,7 +77,7 @@ class PlaceIndex:
         if m.all():
             return self
         return PlaceIndex(self.xy[m], self.desc[m], self.mean, self.std, self.channels,
-                          self.coef[m], self.scale, self.clip)
+                          self.coef[m], self.scale)
 
     def best(self, q: "QueryDescriptor", n: int, block_m: float, *, phase_weight: float = 0.0,
              pool: int = 0, with_distances: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
@@ -157,15 +154,14 @@ class PlaceIndex:
     def arrays(self) -> dict[str, np.ndarray]:
         return {"places_xy": self.xy, "places_desc": self.desc, "places_mean": self.mean,
                 "places_std": self.std, "places_channels": self.channels, "places_coef": self.coef,
-                "places_scale": self.scale, "places_clip": np.broadcast_to(np.asarray(self.clip, np.float32), self.scale.shape)}
+                "places_scale": self.scale}
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "PlaceIndex":
         # every array is required: without the phases the search would silently test every
-        # heading, without the scale or the clip a query would be described unlike the places
+        # heading, without the scale a query would be described unlike the places
         return cls(a["places_xy"], a["places_desc"], a["places_mean"], a["places_std"],
-                   np.asarray(a["places_channels"]), a["places_coef"], np.asarray(a["places_scale"], np.float32),
-                   np.asarray(a["places_clip"], np.float32))
+                   np.asarray(a["places_channels"]), a["places_coef"], np.asarray(a["places_scale"], np.float32))
 
 
 def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarray:
@@ -203,13 +199,6 @@ PLACE_NOISE: dict[str, tuple] = {
     "carpark_area": ((0.03, 0.28, 1.29), (0.03, 0.05, 0.11), (0.06, 0.08, 0.11), (0.07, 0.08, 0.10),
                      (0.03, 0.03, 0.03)),
 }
-
-
-#: the rare channels' z-scored harmonic magnitudes (places' and query's alike) are clipped to +-3:
-#: they are mostly ~0 with a long tail, so a crossing the query sees and its place does not (or a
-#: ring off: the truth is up to 5.7 m from its place) gave one dimension a squared z difference of
-#: 20-30, as much as the whole distance of a good match. Channel name -> clip; others are not clipped
-PLACE_Z_CLIP: dict[str, float] = {"ped_crossing+stop_line": 3.0, "divider": 3.0, "carpark_area": 3.0}
 
 
 def _noise_lists(table) -> dict[str, list | None]:
@@ -299,7 +288,7 @@ def place_channels(specs, markings: bool = False) -> np.ndarray:
 
 
 def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, harmonics: int, stride_m: float,
-                 map_bounds, marking_rings: int = 0, weights=None, z_clip=None) -> PlaceIndex:
+                 map_bounds, marking_rings: int = 0, weights=None) -> PlaceIndex:
     """Ring descriptors of ``canvas`` (raw channels with their validity) at every ``stride_m``
     place of the map: per channel and ring, the magnitudes of the circular harmonics
     ``0..harmonics`` (:func:`~bevclassic.retrieval.descriptors.ring_kernels`; ``|a_0|`` is the
@@ -308,9 +297,7 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
     ``marking_rings > 0`` describes the marking-only channels too, over their first
     ``marking_rings`` rings only (perception sees paint only near the car). ``weights``
     (broadcastable to (described channels, rings, harmonics + 1)) multiply each dimension's
-    squared distance, on top of its channel's weight. Each z-scored magnitude is clipped to
-    +-``z_clip`` (a number for every channel or channel name -> number, a channel not named not
-    clipped; None: :data:`PLACE_Z_CLIP`; inf: no clip) before it is weighted."""
+    squared distance, on top of its channel's weight."""
     import scipy.fft as sfft
 
     from .descriptors import ring_kernels
@@ -326,15 +313,6 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
         raise ValueError(f"weights must broadcast to {dims}, got shape {np.shape(weights)}") from None
     if not (np.isfinite(dw).all() and (dw >= 0).all()):
         raise ValueError("weights must be finite and >= 0")
-    z_clip = PLACE_Z_CLIP if z_clip is None else z_clip
-    if isinstance(z_clip, dict):  # matched by what a channel describes, however its name is written
-        by_key = {channel_key(k): v for k, v in z_clip.items()}
-        per = [by_key.get(channel_key(specs[c].name), math.inf) for c in chans]
-    else:
-        per = [z_clip] * len(chans)
-    clip = np.broadcast_to(np.asarray(per, np.float32)[:, None, None], dims).copy()
-    if not (clip > 0).all():
-        raise ValueError(f"z_clip must be positive (inf: no clip), got {z_clip}")
     marking = np.array([all(c in MARKING_CLASSES for c in specs[i].classes) for i in chans], bool)
     size = F.template_size(res, radius_m)
     kern = ring_kernels(size, res, radius_m, rings, harmonics)  # (R, H+1, S, S), unit mass per ring
@@ -369,10 +347,10 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
     std = np.maximum(desc.std(0), 1e-3)
     scale = np.sqrt(np.array([specs[c].weight for c in chans], np.float32))[:, None, None] * np.sqrt(dw).astype(np.float32)
     scale = scale * ~(marking[:, None, None] & (np.arange(rings) >= marking_rings)[None, :, None])
-    z = (np.clip((desc - mean) / std, -clip, clip) * scale).astype(np.float32)
+    z = ((desc - mean) / std * scale).astype(np.float32)
     c = (coef[..., 1:] / std[..., 1:] * scale[..., 1:]).astype(np.complex64)
     return PlaceIndex(xy.astype(np.float32), z, mean.astype(np.float32), std.astype(np.float32),
-                      chans.astype(np.int64), c, scale, clip)
+                      chans.astype(np.int64), c, scale)
 
 
 @dataclass(frozen=True)
@@ -403,7 +381,7 @@ def query_descriptor(q: F.QueryPyramid, places: PlaceIndex, specs, *, radius_m: 
     n_ok = int(np.argmin(ok)) if not ok.all() else rings
     a = coef[places.channels]
     w = places.scale
-    mag = (np.clip((np.abs(a) - places.mean) / places.std, -places.clip, places.clip) * w).astype(np.float32)
+    mag = ((np.abs(a) - places.mean) / places.std * w).astype(np.float32)
     c = (a[..., 1:] / places.std[..., 1:] * w[..., 1:]).astype(np.complex64)
     c[:, n_ok:] = 0
     return QueryDescriptor(mag, c, n_ok)
