@@ -11,6 +11,7 @@ import pytest
 from bevclassic.geometry import EgoFrame, Pose2D
 from bevclassic.grid import SearchGrid
 from bevclassic.raster import render_query
+from bevclassic.retrieval import _common as C
 from bevclassic.retrieval import _features as F
 from bevclassic.retrieval import places as P
 from bevclassic.retrieval.pyramid import PyramidRetriever
@@ -205,7 +206,7 @@ def test_rescored_place_pairs_start_the_refine_at_the_fine_pose():
         assert math.hypot(res_on.best.pose.x - pose.x, res_on.best.pose.y - pose.y) < 1.0
 
 
-def test_turned_templates_are_the_rendered_ones():
+def test_turned_templates_are_the_rendered_ones(monkeypatch):
     # the rescore renders one of headings 90, 180 or 270 deg apart and turns it for the others: the
     # same templates as rendering every heading, in the headings' order, to the rotation's rounding
     town = toy_town(seed=3, size_m=400.0)
@@ -217,11 +218,22 @@ def test_turned_templates_are_the_rendered_ones():
     h = np.pi / 2
     yaws = np.array([0.3, 1.0, 0.3 + np.pi, -2.0, 1.0 - np.pi, 2.5, 0.3 - np.pi + 2 * np.pi, 0.3 + h, 1.0 - h,
                      -2.0 + 3 * h, 0.0, h, 2 * h, -h, 1.0 + 2 * np.pi])
-    want = F.templates(qf, yaws, resolution=r.config.fine_resolution, size=size, radius_m=r.config.radius_m)
-    got = r._turned_templates(qf, yaws, resolution=r.config.fine_resolution, size=size)
-    for a, b in zip(got, want):
-        assert a.shape == b.shape and np.abs(b).max() > 0.1
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    # and headings a hair either side of a multiple of 90 deg (their remainders round apart)
+    near = np.array([1e-12, -1e-12, h - 1e-12, h + 1e-12, -h - 1e-10, np.pi + 3e-10, -np.pi - 3e-10])
+    render = F.templates
+    rendered = []
+    monkeypatch.setattr(F, "templates", lambda q, y, **k: rendered.append(len(y)) or render(q, y, **k))
+    for ys in (yaws, near):
+        want = render(qf, ys, resolution=r.config.fine_resolution, size=size, radius_m=r.config.radius_m)
+        got = r._turned_templates(qf, ys, resolution=r.config.fine_resolution, size=size)
+        for a, b in zip(got, want):
+            assert a.shape == b.shape and np.abs(b).max() > 0.1
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    # one rendered per family (0.3, 1.0, 2.5 - 90 deg, -2.0 + 180 deg and 0), and the coarse grid's
+    # 36 headings 10 deg apart are 9 rendered
+    assert rendered[0] == 5
+    r._turned_templates(qf, C.yaw_grid(36), resolution=r.config.fine_resolution, size=size)
+    assert rendered[-1] == 9
 
 
 def test_place_rescore_reach_is_bounded_by_the_fine_search():
@@ -277,18 +289,23 @@ def test_rescored_pairs_below_the_refine_ratio_are_not_searched():
     out = {}
     for ratio in (0.0, 0.9):
         r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_refine_min_ratio=ratio))
+        rescore, rescored = r._rescore_pairs, []
+        r._rescore_pairs = lambda *a, **k: rescored.append(rescore(*a, **k)) or rescored[-1]
         res = r.retrieve(q, r.view(r.prepare_map(town), grid))
         d = res.debug
-        out[ratio] = (d["searched_pairs"], d["pairs"], res)
+        out[ratio] = (d["searched_pairs"], d["pairs"], res, rescored[0])
         assert math.hypot(res.best.pose.x - pose.x, res.best.pose.y - pose.y) < 1.0
     assert out[0.0][0] == out[0.0][1]
     assert out[0.9][0] < out[0.9][1] == out[0.0][1]
-    # the pairs not searched keep their rescored pose (and score)
-    d = out[0.9][2].debug
+    # the pairs not searched keep their rescored pose and score, in the cell of that pose (as a
+    # searched hypothesis is put in the cell of its sub-pixel pose)
+    d, rescored = out[0.9][2].debug, sorted(out[0.9][3], key=lambda p: -p[0])
     rest = d["fine_hypotheses"][d["searched_pairs"]:]
-    assert len(rest) == d["pairs"] - d["searched_pairs"]
-    for h, p in zip(rest, d["pair_poses"][d["searched_pairs"]:]):
+    assert len(rest) == d["pairs"] - d["searched_pairs"] > 0
+    for h, p, s in zip(rest, d["pair_poses"][d["searched_pairs"]:], rescored[d["searched_pairs"]:]):
         assert (h[2], h[3], h[4]) == pytest.approx(p, abs=1e-6)
+        assert h[0] == s[0] < 0.9 * rescored[0][0]
+        assert h[1] == tuple(grid.cells_of([h[2], h[3]]).tolist())
     with pytest.raises(ValueError, match="place_refine_min_ratio"):
         PyramidRetriever.Config(place_refine_min_ratio=1.0)
 
