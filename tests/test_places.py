@@ -455,3 +455,23 @@ def test_a_partial_noise_table_changes_its_channels_only():
     others = [i for i in range(len(w0)) if i not in carpark]
     np.testing.assert_array_equal(w1[others], w0[others])
     assert w1[carpark].max() < w0[carpark].max()
+
+
+def test_refine_ratio_zero_searches_every_rescored_pair_also_below_zero():
+    # ratio 0 means every pair is searched: a rescored pair whose 2 m NCC is below 0 too (it was
+    # left out: score >= 0 x best)
+    town = toy_town(seed=3, size_m=400.0)
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    q = render_query(town, Pose2D(203.0, 196.0, 0.7), EgoFrame((200, 200), 0.5))
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_refine_min_ratio=0.0))
+    rescore = r._rescore_pairs
+
+    def with_a_negative(*a, **k):  # the best three rescored pairs, the third scoring below 0
+        pairs = sorted(rescore(*a, **k), key=lambda p: -p[0])[:3]
+        return pairs[:2] + [(-0.05,) + tuple(pairs[2][1:])]
+
+    r._rescore_pairs = with_a_negative
+    d = r.retrieve(q, r.view(r.prepare_map(town), grid)).debug
+    assert d["pairs"] == 3 and d["searched_pairs"] == 3
+    # the negative pair was searched: its refined score is the +-4 m search's, not the -0.05 kept
+    assert d["fine_hypotheses"][-1][0] > -0.05

@@ -355,7 +355,7 @@ class PyramidRetriever:
         #: ``fine_min_coarse_ratio`` of the rescored pairs: their 2 m NCC scores lie closer together
         #: than coarse scores (0.7 searched ~20 pairs), and a pair below 0.9 of the best has not held
         #: a found query on the tuning towns (eval/results/city_scale_notes.md, "Session 11,
-        #: speed11"); the pairs not searched keep their rescore score and pose
+        #: speed11"); the pairs not searched keep their rescore score and pose (0: all are searched)
         place_refine_min_ratio: float = option(0.9, ge=0.0, lt=1.0)
 
         def __post_init__(self):
@@ -574,7 +574,8 @@ class PyramidRetriever:
         the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
         cfg = self.config
         # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
-        # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas)
+        # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
+        # debug["coarse_surface"] is then None, the cell scores are pooled from the places below)
         surface = np.full(pc.shape, -np.inf, np.float32) if cfg.place_rescore_pairs == 0 else None
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
@@ -685,10 +686,11 @@ class PyramidRetriever:
                          float).reshape(-1, 2)
         centres = pf.indices_of(pc.world(peaks[:, 0], peaks[:, 1]))
         yaws = [p[3] for p in pairs]
-        # pairs are sorted by coarse score: the searched ones are a prefix
+        # pairs are sorted by coarse score: the searched ones are a prefix (ratio 0: all of them,
+        # also those scoring below 0, which ``score >= 0 x best`` would leave out)
         searched = len(pairs)
         ratio = cfg.place_refine_min_ratio if rescored else cfg.fine_min_coarse_ratio
-        if pairs and pairs[0][0] > 0:
+        if pairs and pairs[0][0] > 0 and ratio > 0:
             searched = sum(p[0] >= ratio * pairs[0][0] for p in pairs)
         reaches = [cfg.fine_wide_search_m if i < cfg.fine_wide_pairs else search_m for i in range(searched)]
         fine = self._search_hypotheses(qf, index.fine, pf, centres[:searched], yaws[:searched], reaches, weights,
