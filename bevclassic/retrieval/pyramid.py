@@ -872,7 +872,10 @@ class PyramidRetriever:
                                                template=tix[sel])
                 score[sel] = combine(ncc, weights, active)
             else:
-                pairs, back = np.unique(np.stack([which[sel], tix[sel]], 1), axis=0, return_inverse=True)
+                # (patch, template) as one integer key: the same sorted pairs as ``np.unique(axis=0)``,
+                # which sorts rows as opaque bytes at ~15x the cost
+                keys, back = np.unique(which[sel] * len(uniq) + tix[sel], return_inverse=True)
+                pairs = np.stack(np.divmod(keys, len(uniq)), 1)
                 ncc = np.zeros((len(pairs), len(active), span, span), np.float32)
                 ncc[:, act] = masked_ncc_shifted(patches, pairs[:, 0], vals, wts, span=span, groups=groups, known=kn,
                                                  template=pairs[:, 1])
