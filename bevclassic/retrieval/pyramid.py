@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from ..config import check_options, option
 from ..errors import InputError
@@ -838,11 +839,11 @@ class PyramidRetriever:
         for fi, fj in centres:
             corner.setdefault((fi, fj), (e + fi - t, e + fj - t))
         patch_of = {c: k for k, c in enumerate(corner)}
-        patches = np.empty((len(corner), len(act), size, size), canvas.channels.dtype)
-        known = np.empty((len(corner), size, size), canvas.valid.dtype)
-        for k, (r0, c0) in enumerate(corner.values()):
-            np.take(canvas.channels[:, r0:r0 + size, c0:c0 + size], act, axis=0, out=patches[k])
-            known[k] = canvas.valid[r0:r0 + size, c0:c0 + size]
+        r0, c0 = np.array(list(corner.values()), np.intp).reshape(-1, 2).T
+        # every patch in one gather of the canvas's windows (one np.take per patch costs ~1.5x)
+        windows = sliding_window_view(canvas.channels, (size, size), axis=(1, 2))
+        patches = windows[act[None, :], r0[:, None], c0[:, None]]  # (patches, active channels, size, size)
+        known = sliding_window_view(canvas.valid, (size, size))[r0, c0]
         yaws_all = np.array([y + o for y in yaws for o in offs], float)
         which = np.repeat([patch_of[c] for c in centres], len(offs))
         # pairs of one road direction share their headings: each template is made once
