@@ -26,9 +26,6 @@ them into scores in one of two ways (``combine``):
 """
 from __future__ import annotations
 
-import contextlib
-import functools
-
 import numpy as np
 import scipy.fft as sfft
 
@@ -352,27 +349,23 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
     # a template's hypotheses a bounded number at a time: the gathered patches stay a few MB
     # however many pairs share one heading
     step = max(1, 4 * _BATCH_FLOATS // (2 * k_n * length))
-    # with OpenBLAS held to this thread, one product per matrix: ~10 % faster here than
-    # :func:`_small_matmul`'s chunks of the inner axis (a different float summation order)
-    with _blas_one_thread() as one:
-        matmul = np.matmul if one else _small_matmul
-        for u in np.flatnonzero(counts):
-            view[:k_n] = vals[u][:, None, None]
-            view[k_n] = wts[u, 0]
+    for u in np.flatnonzero(counts):
+        view[:k_n] = vals[u][:, None, None]
+        view[k_n] = wts[u, 0]
+        if nq:
+            view[k_n + 1:] = qq[u][:, None, None]
+        for lo in range(starts[u], starts[u] + counts[u], step):
+            hi = min(lo + step, starts[u] + counts[u])
+            n = hi - lo
+            ps = of_patch[lo:hi]
+            x = sub[ps]  # (n, 2, K, L), in cache for the products that follow
+            # per channel, its values' sums: (K, n, L) x (K, L, o)
+            a[lo:hi] = _small_matmul(x[:, 0].transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
+            # the map's and its squares' sums under the weight, every channel in one product
+            bb[lo:hi] = _small_matmul(x.reshape(n * 2 * k_n, length), flat[k_n].T).reshape(n, 2, k_n, o)
             if nq:
-                view[k_n + 1:] = qq[u][:, None, None]
-            for lo in range(starts[u], starts[u] + counts[u], step):
-                hi = min(lo + step, starts[u] + counts[u])
-                n = hi - lo
-                ps = of_patch[lo:hi]
-                x = sub[ps]  # (n, 2, K, L), in cache for the products that follow
-                # per channel, its values' sums: (K, n, L) x (K, L, o)
-                a[lo:hi] = matmul(x[:, 0].transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
-                # the map's and its squares' sums under the weight, every channel in one product
-                bb[lo:hi] = matmul(x.reshape(n * 2 * k_n, length), flat[k_n].T).reshape(n, 2, k_n, o)
-                if nq:
-                    kk = matmul(kn[ps], flat.reshape(-1, length).T).reshape(n, -1, o)
-                    sq[lo:hi], nn[lo:hi], qsq[lo:hi] = kk[:, :k_n], kk[:, k_n:k_n + 1], kk[:, k_n + 1:]
+                kk = _small_matmul(kn[ps], flat.reshape(-1, length).T).reshape(n, -1, o)
+                sq[lo:hi], nn[lo:hi], qsq[lo:hi] = kk[:, :k_n], kk[:, k_n:k_n + 1], kk[:, k_n + 1:]
     back = np.empty(r_n, np.intp)
     back[order] = np.arange(r_n)
     shape = (r_n, k_n, span, span)
@@ -427,56 +420,6 @@ def _ncc_from_moments(a, b, b2, nn, sq, qsq, *, min_var: float, support: np.ndar
     if support is not None:
         out *= np.clip(nn / np.maximum(support, 1e-6), 0.0, 1.0)
     return out
-
-
-# numpy's bundled OpenBLAS, (get, set) of its thread count by name: scipy-openblas's 64-bit
-# symbols first, then a plain OpenBLAS's
-_OPENBLAS_THREAD_CALLS = (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-                          ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-                          ("openblas_get_num_threads", "openblas_set_num_threads"))
-
-
-@functools.cache
-def _openblas_threads():
-    """(get, set) of the thread count of the OpenBLAS numpy links (ctypes), or None when it
-    is not found (another BLAS, another layout): callers then keep :func:`_small_matmul`."""
-    import ctypes
-    import glob
-    import os
-
-    libs = os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs")
-    for path in sorted(glob.glob(os.path.join(libs, "*openblas*"))):
-        try:
-            lib = ctypes.CDLL(path)  # the library numpy loaded: the same handle
-        except OSError:
-            continue
-        for get, put in _OPENBLAS_THREAD_CALLS:
-            if hasattr(lib, get) and hasattr(lib, put):
-                getter, setter = getattr(lib, get), getattr(lib, put)
-                getter.restype, getter.argtypes = ctypes.c_int, []
-                setter.restype, setter.argtypes = None, [ctypes.c_int]
-                return getter, setter
-    return None
-
-
-@contextlib.contextmanager
-def _blas_one_thread():
-    """Hold OpenBLAS to the calling thread for the block (then restore its count); yields
-    whether it could. Products of any size then run where :func:`_small_matmul`'s do, in one
-    call instead of its chunks (the threshold it stays below is OpenBLAS's own)."""
-    calls = _openblas_threads()
-    if calls is None:
-        yield False
-        return
-    getter, setter = calls
-    before = getter()
-    if before != 1:
-        setter(1)
-    try:
-        yield True
-    finally:
-        if before != 1:
-            setter(before)
 
 
 def _small_matmul(x: np.ndarray, y: np.ndarray, max_work: int = 1 << 18) -> np.ndarray:

@@ -105,15 +105,9 @@ def test_masked_ncc_shifted_equals_local(with_known, chunked, groups, monkeypatc
 
 
 
-@pytest.mark.parametrize("hold", [True, False])
-def test_masked_ncc_shifted_over_the_blas_cap(hold, monkeypatch):
-    # products past _small_matmul's 2^18 multiply-adds (24 hypotheses of one template): in one
-    # call with OpenBLAS held to this thread, or in its chunks when that library is not found;
-    # both give masked_ncc_local's scores up to the summation order
-    import bevclassic.ncc as ncc
-
-    if not hold:
-        monkeypatch.setattr(ncc, "_openblas_threads", lambda: None)
+def test_masked_ncc_shifted_over_the_blas_cap():
+    # products past _small_matmul's 2^18 multiply-adds (24 hypotheses of one template) run in its
+    # chunks of the inner axis: masked_ncc_local's scores up to the summation order
     rng = np.random.default_rng(5)
     k, s, span = 4, 18, 3
     patches, known = _patches(rng, 6, k, s + span - 1, False)
@@ -128,24 +122,6 @@ def test_masked_ncc_shifted_over_the_blas_cap(hold, monkeypatch):
     assert np.abs(ref).max() > 0.05
     np.testing.assert_allclose(got, ref, rtol=0, atol=2e-6)
 
-
-def test_blas_one_thread_restores_the_thread_count():
-    import bevclassic.ncc as ncc
-
-    calls = ncc._openblas_threads()
-    if calls is None:
-        pytest.skip("numpy's BLAS is not an OpenBLAS found by name")
-    get, put = calls
-    before = get()
-    try:
-        put(2)
-        two = get()  # 2, or the library's own cap
-        with ncc._blas_one_thread() as one:
-            assert one and get() == 1
-        assert get() == two
-    finally:
-        put(before)
-    assert get() == before
 
 def _modes_by_hand(p, yaws, k, sep):
     """Circular local maxima, best first, each at least ``sep`` from every better one kept."""
