@@ -438,3 +438,57 @@ def test_a_partial_noise_table_changes_its_channels_only():
     others = [i for i in range(len(w0)) if i not in carpark]
     np.testing.assert_array_equal(w1[others], w0[others])
     assert w1[carpark].max() < w0[carpark].max()
+
+
+def test_shifted_query_centres_rank_each_place_by_its_least_distance():
+    # best() with shifted centres ranks every place by its least distance over the centres
+    # (brute force), and its phases and heading profile are those of the centre nearest it
+    rng = np.random.default_rng(7)
+    pi = _lattice_index(rng)
+    q0 = _query(rng, pi, 3)
+    extra = [_query(rng, pi, 3) for _ in range(4)]
+    q = P.QueryDescriptor(q0.mag, q0.coef, 3, np.stack([e.mag for e in extra]), np.stack([e.coef for e in extra]))
+    per = np.stack([pi.distances(c.mag, 3) for c in [q0] + extra], 1)  # (places, centres)
+    d2, win = per.min(1), per.argmin(1)
+    want, _ = _block_best(pi, d2, 24.0, 25)
+    assert list(pi.best(q, 25, 24.0)) == want
+    assert list(pi.best(q, 25, 24.0)) != list(pi.best(q0, 25, 24.0))
+    idx = np.arange(0, len(pi.xy), 7)
+    alone = [q0] + extra
+    for k in range(5):
+        at = idx[win[idx] == k]
+        assert len(at)  # every centre is some place's nearest
+        np.testing.assert_allclose(pi.phase_distances(q, at), pi.phase_distances(alone[k], at), rtol=1e-4, atol=1e-3)
+        yaws = np.arange(36) * (np.pi / 18)
+        np.testing.assert_allclose(pi.heading_profiles(q, at, yaws), pi.heading_profiles(alone[k], at, yaws),
+                                   rtol=1e-4, atol=1e-3)
+    with pytest.raises(ValueError, match="shifts"):
+        P.query_descriptor(None, pi, [], radius_m=50.0, min_coverage=0.5, shifts=3)
+
+
+def test_a_query_between_places_is_described_at_a_shifted_centre_like_the_place():
+    # a query half a stride from a place along both axes: its centre shifted back onto the place
+    # (ego x forward, y left; the heading turns the shift) describes nearly the place itself, far
+    # nearer than the vehicle's own centre does; the search then ranks the truth's place higher
+    town = toy_town(seed=3, size_m=400.0)
+    r, mi = _town_places(town)
+    cfg, pi = r.config, mi.places
+    s = cfg.place_stride_m / 2
+    inner = np.flatnonzero(((pi.xy >= 100) & (pi.xy <= 300)).all(1))
+    gains = []
+    for at in inner[np.random.default_rng(8).choice(len(inner), 6, replace=False)]:
+        for yaw in (0.0, 2.0):
+            c, sn = math.cos(yaw), math.sin(yaw)
+            # the vehicle at the place + R(yaw) (s, s): the ego shift (-1, -1) s lands on the place
+            x, y = (float(v) for v in pi.xy[at] + np.array([c * s - sn * s, sn * s + c * s]))
+            (qc,) = F.query_pyramid(render_query(town, Pose2D(x, y, yaw), EgoFrame((200, 200), 0.5)), r.specs,
+                                    edge_sigma_m=cfg.coarse_edge_sigma_m, resolutions=[cfg.coarse_resolution])
+            qd = P.query_descriptor(qc, pi, r.specs, radius_m=cfg.radius_m, min_coverage=cfg.place_min_coverage,
+                                    shifts=8, shift_m=s)
+            own = float(((qd.mag - pi.desc[at]) ** 2).sum())
+            back = float(((qd.shift_mag[7] - pi.desc[at]) ** 2).sum())  # QUERY_SHIFTS[8][7] = (-1, -1)
+            gains.append(own / max(back, 1e-9))
+            d, k = pi._shifted(qd, np.array([at]))
+            assert d[0] <= min(own, back) * (1 + 1e-4) + 1e-3 and k[0] > 0
+    # the shifted centre is several times nearer the place (3.7-11.5x here)
+    assert np.median(gains) > 4 and min(gains) > 2, gains
