@@ -357,11 +357,6 @@ class PyramidRetriever:
         #: a found query on the tuning towns (eval/results/city_scale_notes.md, "Session 11,
         #: speed11"); the pairs not searched keep their rescore score and pose
         place_refine_min_ratio: float = option(0.9, ge=0.0, lt=1.0)
-        #: the query is also described at ``place_query_shifts`` centres (0, 4 or 8) half a place
-        #: stride from the vehicle, and each place ranked by its least distance over them
-        #: (:func:`~bevclassic.retrieval.places.query_descriptor`): the vehicle sits up to 5.7 m
-        #: from the nearest place of the 8 m lattice, whose inner rings then differ a lot
-        place_query_shifts: int = 0
 
         def __post_init__(self):
             check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
@@ -387,9 +382,6 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
-            if self.place_query_shifts not in P.QUERY_SHIFTS:
-                raise ValueError(f"place_query_shifts must be one of {sorted(P.QUERY_SHIFTS)}, "
-                                 f"got {self.place_query_shifts!r}")
             if self.coarse_rotations < 4:
                 raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
             if self.place_headings > self.coarse_rotations:
@@ -423,7 +415,7 @@ class PyramidRetriever:
         "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
         "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
         "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_prior_weight",
-        "place_refine_min_ratio", "place_query_shifts"})
+        "place_refine_min_ratio"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -585,8 +577,7 @@ class PyramidRetriever:
         # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas)
         surface = np.full(pc.shape, -np.inf, np.float32) if cfg.place_rescore_pairs == 0 else None
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
-                                min_coverage=cfg.place_min_coverage, shifts=cfg.place_query_shifts,
-                                shift_m=cfg.place_stride_m / 2)
+                                min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
             return [], surface, np.full(pc.grid.shape, -np.inf)
         shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
