@@ -12,8 +12,7 @@ places; variants alternate query by query) and the places' memory.
 A variant is ``NAME=JSON`` with any of: ``rings``, ``harmonics``, ``marking_rings``, ``noise``
 ({}: unweighted), ``noise_floor``, ``weights`` (build; nested lists broadcast to channels x rings
 x harmonics, instead of the noise weights), ``phase_weight``, ``pool``, ``candidates``,
-``min_coverage``, ``shifts``, ``shift_m`` (query: :func:`~bevclassic.retrieval.places.query_descriptor`'s
-centre shifts); unset ones are ``PyramidRetriever.Config``'s place options
+``min_coverage`` (query); unset ones are ``PyramidRetriever.Config``'s place options
 (``place_marking_rings``, ``place_noise``, ...). ``old={"marking_rings": 0, "noise": {}}`` is the
 descriptor before session 9.
 ``--noise`` also prints, per descriptor dimension, the mean squared difference between a query's
@@ -39,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 BUILD = ("rings", "harmonics", "marking_rings", "noise", "noise_floor", "weights")
-QUERY = ("phase_weight", "pool", "candidates", "min_coverage", "shifts", "shift_m")
+QUERY = ("phase_weight", "pool", "candidates", "min_coverage")
 
 
 def _variant(text: str) -> tuple[str, dict]:
@@ -69,8 +68,7 @@ def _settings(cfg, v: dict, specs) -> tuple[dict, dict]:
             raise SystemExit(f"--variants {v}: {e} (give \"noise\": {{}} or a table of that shape)") from None
     del b["noise"], b["noise_floor"]
     query = {"phase_weight": cfg.place_phase_weight, "pool": cfg.place_phase_pool,
-             "candidates": cfg.place_candidates, "min_coverage": cfg.place_min_coverage, "shifts": 0,
-             "shift_m": cfg.place_stride_m / 2}
+             "candidates": cfg.place_candidates, "min_coverage": cfg.place_min_coverage}
     query.update({k: v[k] for k in QUERY if k in v})
     return b, query
 
@@ -128,8 +126,7 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
         for name in names[qi % len(names):] + names[:qi % len(names)]:
             b, q = _settings(cfg, variants[name], r.specs)
             pi = built[json.dumps(b, sort_keys=True)][0]
-            qd = P.query_descriptor(qc, pi, r.specs, radius_m=cfg.radius_m, min_coverage=q["min_coverage"],
-                                    shifts=q["shifts"], shift_m=q["shift_m"])
+            qd = P.query_descriptor(qc, pi, r.specs, radius_m=cfg.radius_m, min_coverage=q["min_coverage"])
             if qd.rings == 0:
                 out[name]["rows"].append({"id": s.id, "rank": math.inf, "s": 0.0})
                 continue

@@ -61,12 +61,10 @@ def ring_kernels(size: int, resolution: float, radius_m: float, rings: int, harm
     return out
 
 
-def _query_coefficients(q: F.QueryPyramid, radius_m: float, rings: int, harmonics: int,
-                        centre: tuple[float, float] = (0.0, 0.0)):
-    """(K, rings, H+1) complex coefficients over observed pixels and (rings,) coverage, of the
-    rings around ego point ``centre`` (metres; the vehicle by default)."""
+def _query_coefficients(q: F.QueryPyramid, radius_m: float, rings: int, harmonics: int):
+    """(K, rings, H+1) complex coefficients over observed pixels and (rings,) coverage."""
     ego = q.frame.pixel_centers_ego()
-    x, y = ego[..., 0] - centre[0], ego[..., 1] - centre[1]
+    x, y = ego[..., 0], ego[..., 1]
     rho = np.hypot(x, y)
     phi = np.arctan2(y, x)
     edges = np.linspace(0.0, radius_m, rings + 1)

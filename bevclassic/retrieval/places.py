@@ -40,10 +40,6 @@ __all__ = ["PlaceIndex", "QueryDescriptor", "build_places", "query_descriptor", 
            "local_matched_filter", "PLACE_NOISE", "noise_weights"]
 
 
-#: places (the best by the vehicle's own centre) that :meth:`PlaceIndex.best` ranks again by
-#: their least distance over a query's shifted centres (:func:`query_descriptor` ``shifts``)
-SHIFT_POOL = 10000
-
 #: headings (an even lattice) over which :meth:`PlaceIndex.phase_distances` lines up the phases
 PHASE_HEADINGS = 36
 
@@ -95,26 +91,14 @@ class PlaceIndex:
         magnitude distance plus ``phase_weight`` times their :meth:`phase_distances` (the
         magnitudes cannot tell a scene from one with its rings turned against each other).
         ``with_distances``: also the distances that ranked them (ascending), ``(indices, distances)``.
-        A query with shifted centres (:func:`query_descriptor` ``shifts``) ranks the best
-        :data:`SHIFT_POOL` places by the vehicle's centre again by their least distance over all
-        its centres, and each place's phases are those of its nearest centre.
         """
         d2 = self.distances(q.mag, q.rings)
         m = len(d2)
         part = np.arange(m)
-        if len(q.shift_mag) and m > 0:
-            # the shifted centres only over the best SHIFT_POOL places by the vehicle's centre: a
-            # product over every place with a column per centre costs ~2x one column (it is not
-            # memory-bound), and a place the shifts lift into the shortlist is rarely far down
-            if SHIFT_POOL < m:
-                # ascending: np.take of sorted rows reads the matrix in order (several times faster)
-                part = np.sort(np.argpartition(d2, SHIFT_POOL - 1)[:SHIFT_POOL])
-            d2 = self._shifted(q, part)[0]
         if phase_weight > 0 and pool > 0 and m > 0:
-            if pool < len(part):
-                sub = np.argpartition(d2, pool - 1)[:pool]
-                part, d2 = part[sub], d2[sub]
-            d2 = d2 + phase_weight * self.phase_distances(q, part)
+            if pool < m:
+                part = np.argpartition(d2, pool - 1)[:pool]
+            d2 = d2[part] + phase_weight * self.phase_distances(q, part)
         blocks = self._blocks(block_m)[part]
         m = len(d2)
         take = min(m, 32 * n)
@@ -131,67 +115,21 @@ class PlaceIndex:
 
     def heading_profiles(self, q: "QueryDescriptor", idx: np.ndarray, yaws: np.ndarray) -> np.ndarray:
         """(len(idx), len(yaws)) ``Re sum_{c,r,k>=1} a_place conj(a_query) e^{i k yaw}``: how well
-        the query turned by each heading matches each place's harmonics (with shifted centres: those
-        of the centre nearest the place).
+        the query turned by each heading matches each place's harmonics.
 
         Rotating the scene by ``yaw`` multiplies harmonic ``k`` by ``exp(-i k yaw)``
         (:mod:`~bevclassic.retrieval.descriptors`), so the profile peaks at the heading that
         lines the query's phases up with the place's."""
-        return self._profiles_at(q, idx, yaws)
+        return _profiles(self.coef[idx], q, yaws)
 
     def phase_distances(self, q: "QueryDescriptor", idx: np.ndarray) -> np.ndarray:
         """(len(idx),) the part of the complex distance ``min_yaw |a_place - e^{-ik yaw} a_query|^2``
         of harmonics ``k >= 1`` that the magnitudes do not see: ``2 (sum |a_p| |a_q| - max_yaw profile)``,
         0 when one heading lines every phase up. The maximum is taken over :data:`PHASE_HEADINGS` headings."""
-        idx = np.asarray(idx)
-        yaws = np.arange(PHASE_HEADINGS) * (2 * np.pi / PHASE_HEADINGS)
-        out = np.empty(len(idx))
-        for k, at in self._by_shift(q, idx):
-            c = self.coef[idx[at]]
-            prof = _profiles(c, q.coefs(k), yaws)
-            mags = np.abs(c).reshape(len(at), -1) @ np.abs(q.coefs(k)).reshape(-1)
-            out[at] = 2.0 * np.maximum(mags - prof.max(1), 0.0)
-        return out
-
-    def _shifted(self, q: "QueryDescriptor", idx: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """((N,) or (len(idx),) the least squared distance of each place over the query's centre
-        and its shifted centres, (same,) the index of the centre that reached it (0: the query's own).
-
-        One product with a row per centre. ``|d - q_k|^2 = |d|^2 - 2 (d.q_k - |q_k|^2 / 2)``: the least
-        distance is the greatest ``d.q_k - |q_k|^2 / 2``."""
-        rings = q.rings
-        if "norms" not in self._cache:
-            self.distances(q.mag, rings)
-        qs = np.concatenate([q.mag[None], q.shift_mag]).astype(np.float32)
-        qs[:, :, rings:] = 0
-        qs = qs.reshape(len(qs), -1)
-        flat = self.desc.reshape(len(self.xy), -1)
-        norms = self._cache["norms"][:, rings]
-        if idx is not None:
-            flat, norms = np.take(flat, idx, 0), norms[idx]
-        g = qs @ flat.T  # (centres, places): the reductions below run over contiguous rows
-        g -= 0.5 * np.einsum("kd,kd->k", qs, qs)[:, None]
-        k = g.argmax(0)
-        return norms - 2.0 * g[k, np.arange(g.shape[1])], k
-
-    def _by_shift(self, q: "QueryDescriptor", idx: np.ndarray):
-        """(centre k, positions in ``idx``) of the places whose nearest query centre is ``k``."""
-        if not len(q.shift_mag):
-            yield 0, np.arange(len(idx))
-            return
-        win = self._shifted(q, idx)[1]
-        for k in np.unique(win).tolist():
-            yield k, np.flatnonzero(win == k)
-
-    def _profiles_at(self, q: "QueryDescriptor", idx: np.ndarray, yaws: np.ndarray) -> np.ndarray:
-        """:func:`_profiles` of places ``idx``, each against the query centre nearest it."""
-        idx = np.asarray(idx)
-        if not len(q.shift_mag):
-            return _profiles(self.coef[idx], q.coef, yaws)
-        out = np.empty((len(idx), len(yaws)))
-        for k, at in self._by_shift(q, idx):
-            out[at] = _profiles(self.coef[idx[at]], q.coefs(k), yaws)
-        return out
+        c = self.coef[idx]
+        prof = _profiles(c, q, np.arange(PHASE_HEADINGS) * (2 * np.pi / PHASE_HEADINGS))
+        mags = np.abs(c).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
+        return 2.0 * np.maximum(mags - prof.max(1), 0.0)
 
     def distances(self, q: np.ndarray, rings: int) -> np.ndarray:
         """(N,) squared distance of every place to descriptor ``q`` over its first ``rings`` rings."""
@@ -226,15 +164,14 @@ class PlaceIndex:
                    np.asarray(a["places_channels"]), a["places_coef"], np.asarray(a["places_scale"], np.float32))
 
 
-def _profiles(c: np.ndarray, qcoef: np.ndarray, yaws: np.ndarray) -> np.ndarray:
-    """:meth:`PlaceIndex.heading_profiles` of the places' harmonics ``c`` (P, C, R, H) against the
-    query's harmonics ``qcoef`` (C, R, H)."""
+def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarray:
+    """:meth:`PlaceIndex.heading_profiles` of the places' harmonics ``c`` (P, C, R, H)."""
     h = c.shape[-1]
     # z_k = sum_{c,r} a_place conj(a_query) of each harmonic k as one product over the places'
     # contiguous rows: a block matrix whose column k holds harmonic k's query coefficients
     # (a per-harmonic product would run over strided columns, several times slower)
     qk = np.zeros((math.prod(c.shape[1:-1]), h, h), np.complex64)
-    qk[:, np.arange(h), np.arange(h)] = np.conj(qcoef).reshape(-1, h)
+    qk[:, np.arange(h), np.arange(h)] = np.conj(q.coef).reshape(-1, h)
     z = c.reshape(len(c), -1) @ qk.reshape(-1, h)
     # Re(z_k e^{i k yaw}) = Re z_k cos(k yaw) - Im z_k sin(k yaw)
     ang = np.outer(np.arange(1, h + 1), yaws)
@@ -430,55 +367,24 @@ class QueryDescriptor:
     mag: np.ndarray
     coef: np.ndarray
     rings: int
-    #: (S, C, R, H+1) and (S, C, R, H): the same at S centres shifted from the vehicle
-    #: (:func:`query_descriptor` ``shifts``); none by default
-    shift_mag: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 0), np.float32))
-    shift_coef: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0, 0), np.complex64))
-
-    def coefs(self, k: int) -> np.ndarray:
-        """The harmonics of centre ``k`` (0: the vehicle's, ``k >= 1``: shifted centre ``k - 1``)."""
-        return self.coef if k == 0 else self.shift_coef[k - 1]
-
-
-#: the query centre shifts of :func:`query_descriptor` ``shifts``, in units of ``shift_m``
-QUERY_SHIFTS = {0: np.zeros((0, 2)),
-                4: np.array([(1, 0), (-1, 0), (0, 1), (0, -1)], float),
-                8: np.array([(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)], float)}
 
 
 def query_descriptor(q: F.QueryPyramid, places: PlaceIndex, specs, *, radius_m: float,
-                     min_coverage: float, shifts: int = 0, shift_m: float = 4.0) -> QueryDescriptor:
+                     min_coverage: float) -> QueryDescriptor:
     """A query's ring descriptor over its observed pixels only, and how many rings (from the
-    centre) it observed at least ``min_coverage`` of.
-
-    ``shifts`` (a key of :data:`QUERY_SHIFTS`: 0, 4 or 8) also describes the query around that
-    many centres ``shift_m`` along its own axes (and diagonals) from the vehicle: the places lie on
-    a lattice, so the vehicle sits up to half a diagonal from the nearest, whose inner rings then
-    differ a lot; a shifted centre lands nearer some place (:meth:`PlaceIndex.best` takes each
-    place's least distance over the centres). The rings observed are the vehicle's."""
+    centre) it observed at least ``min_coverage`` of."""
     from .descriptors import _query_coefficients
 
-    if shifts not in QUERY_SHIFTS:
-        raise ValueError(f"shifts must be one of {sorted(QUERY_SHIFTS)}, got {shifts!r}")
     _, rings, nh = places.mean.shape
     coef, cover = _query_coefficients(q, radius_m, rings, nh - 1)
     ok = cover >= min_coverage
     n_ok = int(np.argmin(ok)) if not ok.all() else rings
+    a = coef[places.channels]
     w = places.scale
-
-    def describe(coef):
-        a = coef[places.channels]
-        mag = ((np.abs(a) - places.mean) / places.std * w).astype(np.float32)
-        c = (a[..., 1:] / places.std[..., 1:] * w[..., 1:]).astype(np.complex64)
-        c[:, n_ok:] = 0
-        return mag, c
-
-    mag, c = describe(coef)
-    if not shifts:
-        return QueryDescriptor(mag, c, n_ok)
-    more = [describe(_query_coefficients(q, radius_m, rings, nh - 1, centre=tuple(shift_m * o))[0])
-            for o in QUERY_SHIFTS[shifts]]
-    return QueryDescriptor(mag, c, n_ok, np.stack([m for m, _ in more]), np.stack([x for _, x in more]))
+    mag = ((np.abs(a) - places.mean) / places.std * w).astype(np.float32)
+    c = (a[..., 1:] / places.std[..., 1:] * w[..., 1:]).astype(np.complex64)
+    c[:, n_ok:] = 0
+    return QueryDescriptor(mag, c, n_ok)
 
 
 def heading_indices(profiles: np.ndarray, modes: int, spread: int) -> np.ndarray:
