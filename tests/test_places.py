@@ -59,6 +59,46 @@ def test_best_places_are_the_exact_nearest_one_per_block():
     assert len(pi.best(_query(rng, pi, 4), 10_000, 24.0)) == 10 * 10  # 240 m square, 24 m blocks: every block once
 
 
+def test_distances_skip_the_undescribed_dimensions_exactly():
+    # dimensions with scale 0 are 0 at every place; the product reads only the others, and the
+    # distances are still the full ones (also where the query is not 0 there)
+    rng = np.random.default_rng(4)
+    pi = _lattice_index(rng)
+    scale = np.ones(pi.desc.shape[1:], np.float32)
+    scale[1, 2:] = 0
+    scale[2, 3, 1:] = 0
+    pi = P.PlaceIndex(pi.xy, pi.desc * scale, pi.mean, pi.std, pi.channels, pi.coef, scale)
+    for rings in (4, 3, 1):
+        q = _query(rng, pi, rings)
+        d2 = ((pi.desc[:, :, :rings].astype(np.float64) - q.mag[None, :, :rings]) ** 2).sum((1, 2, 3))
+        np.testing.assert_allclose(pi.distances(q.mag, rings), d2, rtol=1e-5, atol=1e-3)
+    cols, flat = pi._cache["described"]
+    assert flat.shape == (len(pi.xy), int((scale != 0).sum())) and flat.flags.c_contiguous
+    np.testing.assert_array_equal(flat, pi.desc.reshape(len(pi.xy), -1)[:, scale.reshape(-1) != 0])
+
+
+def test_pool_pruned_by_the_principal_bound_is_the_exact_nearest():
+    # the pool's places by a lower bound in a few principal directions, then measured exactly:
+    # the same set as the brute-force nearest (correlated dimensions, a few far outliers)
+    rng = np.random.default_rng(6)
+    pi = _lattice_index(rng, n_side=60)
+    mix = rng.normal(size=(36, 36)).astype(np.float32) * np.linspace(1.0, 0.05, 36, dtype=np.float32)[:, None]
+    desc = (pi.desc.reshape(len(pi.xy), -1) @ mix).reshape(pi.desc.shape)
+    desc[::97] *= 30
+    pi = P.PlaceIndex(pi.xy, desc, pi.mean, pi.std, pi.channels, pi.coef, pi.scale)
+    for rings in (4, 2):
+        for k in (1, 50, 700, 1800, 3599):
+            for at in (5, 97, 1000):
+                q = P.QueryDescriptor(desc[at] + rng.normal(size=desc.shape[1:]).astype(np.float32), pi.coef[0], rings)
+                d2 = ((desc[:, :, :rings].astype(np.float64) - q.mag[:, :rings]) ** 2).sum((1, 2, 3))
+                idx, dist = pi._nearest(q, k)
+                assert len(idx) == k
+                assert set(idx.tolist()) == set(np.argsort(d2, kind="stable")[:k].tolist()), (rings, k, at)
+                full = pi.distances(q.mag, rings)  # the same float32 sums, up to their order
+                np.testing.assert_allclose(dist, full[idx], rtol=1e-5, atol=1e-5 * float(np.abs(full).max()))
+        assert pi._cache[("principal", rings)][2].shape == (len(pi.xy), P.PRUNE_DIMS)
+
+
 def test_phase_distance_is_what_the_magnitudes_miss():
     rng = np.random.default_rng(1)
     pi = _lattice_index(rng)

@@ -43,6 +43,10 @@ __all__ = ["PlaceIndex", "QueryDescriptor", "build_places", "query_descriptor", 
 #: headings (an even lattice) over which :meth:`PlaceIndex.phase_distances` lines up the phases
 PHASE_HEADINGS = 36
 
+#: principal directions of the places' descriptors whose distance bounds the full one from
+#: below in :meth:`PlaceIndex.best`'s pool (16 of 72 hold ~93 % of the spread at 25 km2)
+PRUNE_DIMS = 16
+
 
 @dataclass(frozen=True, eq=False)
 class PlaceIndex:
@@ -86,19 +90,24 @@ class PlaceIndex:
 
         Neighbouring places of one street look alike, so the nearest places in descriptor
         space crowd around a few spots; one per block spreads the same budget over ``n``
-        distinct spots. The distances are exact (a matrix-vector product over all places).
+        distinct spots. The distances are exact (a matrix-vector product over all places, or
+        for the phase pool :meth:`_nearest`'s pruned search).
         With ``phase_weight > 0`` the best ``pool`` places by magnitude are ranked again by
         magnitude distance plus ``phase_weight`` times their :meth:`phase_distances` (the
         magnitudes cannot tell a scene from one with its rings turned against each other).
         ``with_distances``: also the distances that ranked them (ascending), ``(indices, distances)``.
         """
-        d2 = self.distances(q.mag, q.rings)
-        m = len(d2)
-        part = np.arange(m)
-        if phase_weight > 0 and pool > 0 and m > 0:
-            if pool < m:
-                part = np.argpartition(d2, pool - 1)[:pool]
-            d2 = d2[part] + phase_weight * self.phase_distances(q, part)
+        m = len(self.xy)
+        if phase_weight > 0 and 0 < pool < m and q.rings > 0:
+            part, d2 = self._nearest(q, pool)
+            d2 = d2 + phase_weight * self.phase_distances(q, part)
+        else:
+            d2 = self.distances(q.mag, q.rings)
+            part = np.arange(m)
+            if phase_weight > 0 and pool > 0 and m > 0:
+                if pool < m:
+                    part = np.argpartition(d2, pool - 1)[:pool]
+                d2 = d2[part] + phase_weight * self.phase_distances(q, part)
         blocks = self._blocks(block_m)[part]
         m = len(d2)
         take = min(m, 32 * n)
@@ -133,15 +142,77 @@ class PlaceIndex:
 
     def distances(self, q: np.ndarray, rings: int) -> np.ndarray:
         """(N,) squared distance of every place to descriptor ``q`` over its first ``rings`` rings."""
+        cols, flat = self._described()
+        qm = np.zeros(self.desc.shape[1:], np.float32)
+        qm[:, :rings] = q[:, :rings]
+        qv = qm.reshape(-1)
+        return self._cache["norms"][:, rings] - 2.0 * (flat @ qv[cols]) + float(qv @ qv)
+
+    def _described(self) -> tuple[np.ndarray, np.ndarray]:
+        """The described dimensions (flat indices) and a contiguous (N, D') copy of the places'
+        descriptors over them; builds the per-ring cumulative norms too."""
         if "norms" not in self._cache:
             per_ring = np.einsum("ncrh,ncrh->nr", self.desc, self.desc)
             self._cache["norms"] = np.concatenate([np.zeros((len(self.xy), 1), np.float32),
                                                    np.cumsum(per_ring, 1, dtype=np.float32)], 1)
-        qm = np.zeros_like(self.desc[0]) if len(self.xy) else np.zeros(self.mean.shape, np.float32)
-        qm[:, :rings] = q[:, :rings]
-        flat = self.desc.reshape(len(self.xy), -1)
+        if "described" not in self._cache:
+            # the dimensions with scale 0 (e.g. a marking channel's outer rings) are 0 at every
+            # place; the product is memory-bound, so a contiguous copy without them (~80 % of
+            # the dimensions) reads ~80 % of the bytes; built once, like the norms
+            cols = np.flatnonzero(np.broadcast_to(self.scale, self.desc.shape[1:]).reshape(-1) != 0)
+            self._cache["described"] = (cols, np.ascontiguousarray(self.desc.reshape(len(self.xy), -1)[:, cols]))
+        return self._cache["described"]
+
+    def _nearest(self, q: "QueryDescriptor", k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` places of least :meth:`distances` over the query's rings (any order) and
+        those distances.
+
+        Exact, but most places are ruled out by a lower bound: the distance in the
+        :data:`PRUNE_DIMS` principal directions of the places' descriptors over those rings (a
+        projection on orthonormal directions never lengthens a difference). Among the ``2k``
+        places of least bound, the ``k``-th least distance ``t`` bounds the ``k``-th nearest
+        place's, so only the places whose bound is within ``t`` (~2-5 % at 25 km2) are measured
+        exactly. The directions are found once per number of rings, on every ~20,000th place."""
+        cols, flat = self._described()
+        rings = q.rings
+        key = ("principal", rings)
+        if key not in self._cache:
+            # the described dimensions of the first ``rings`` rings
+            seen = np.flatnonzero(np.unravel_index(cols, self.desc.shape[1:])[1] < rings)
+            sample = flat[::max(1, len(flat) // 20_000)][:, seen].astype(np.float64)
+            mu = np.zeros(len(cols))
+            mu[seen] = sample.mean(0)
+            basis = np.zeros((len(cols), min(PRUNE_DIMS, len(seen), len(sample))))
+            basis[seen] = np.linalg.svd(sample - mu[seen], full_matrices=False)[2][:basis.shape[1]].T
+            b32, mu32 = basis.astype(np.float32), mu.astype(np.float32)
+            # (flat - mu) @ basis without an (N, D') temporary; the other rings' rows are 0
+            proj = flat @ b32 - mu32 @ b32
+            # the bound is a float32 sum of large terms: each place's norm is shrunk by 1e-4 of
+            # itself to leave room for the rounding (the bound only gets weaker)
+            shrunk = np.einsum("nk,nk->n", proj, proj) * np.float32(1 - 1e-4)
+            self._cache[key] = (mu32, b32, proj, shrunk)
+        mu, basis, proj, shrunk = self._cache[key]
+        qm = np.zeros(self.desc.shape[1:], np.float32)
+        qm[:, :rings] = q.mag[:, :rings]
         qv = qm.reshape(-1)
-        return self._cache["norms"][:, rings] - 2.0 * (flat @ qv) + float(qv @ qv)
+        qc = qv[cols]
+        z = (qc - mu) @ basis
+        zz, qq = float(z @ z), float(qv @ qv)
+        lb = shrunk - 2.0 * (proj @ z) + zz
+        norms = self._cache["norms"][:, rings]
+
+        def exact(idx):
+            return norms[idx] - 2.0 * (flat[idx] @ qc) + qq
+
+        m = len(lb)
+        first = np.sort(np.argpartition(lb, 2 * k - 1)[:2 * k]) if 2 * k < m else np.arange(m)
+        t = float(np.partition(exact(first), k - 1)[k - 1])
+        cand = np.flatnonzero(lb <= t + 1e-4 * (zz + qq + abs(t)))
+        if len(cand) < k:  # only if the rounding room were too small: measure every place
+            cand = np.arange(m)
+        d = exact(cand)
+        keep = np.argpartition(d, k - 1)[:k]
+        return cand[keep], d[keep]
 
     def _blocks(self, block_m: float) -> np.ndarray:
         key = ("blocks", float(block_m))
