@@ -353,10 +353,10 @@ class PyramidRetriever:
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
         place_refine_search_m: float = option(4.0, ge=0.0)
-        #: ``fine_min_coarse_ratio`` of the rescored pairs: their 2 m NCC scores lie closer together
-        #: than coarse scores (0.7 searched ~20 pairs), and a pair below 0.9 of the best has not held
-        #: a found query on the tuning towns (eval/results/city_scale_notes.md, "Session 11,
-        #: speed11"); the pairs not searched keep their rescore score and pose (0: all are searched)
+        #: ``fine_min_coarse_ratio`` for the rescored pairs: their 2 m NCC scores lie closer together
+        #: than coarse scores, so the window's ratio would search nearly all of them, while no query
+        #: of the tuning towns was found from a pair below this fraction of the best; the pairs not
+        #: searched keep their rescore score and pose (0: all are searched)
         place_refine_min_ratio: float = option(0.9, ge=0.0, lt=1.0)
 
         def __post_init__(self):
