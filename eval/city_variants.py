@@ -7,6 +7,10 @@ process so that the machine's load hits them alike; ``window`` variants search t
 pooled: R@1m count, median CPU ms (retrieve + align + integrity, ``time.process_time``), that
 median over the window variant's, and the queries won / lost against the first whole-map variant.
 
+With ``--base REV`` a variant written ``base:NAME=JSON`` runs the code of git revision ``REV``
+(its ``bevclassic`` exported as a package ``bevbase``) in the same process, so that a code change
+is timed against the code before it query by query, as a settings change is.
+
 Reproduce ``city_scale_notes.md`` "Session 8, lead" (run 2; tuning seeds < 100 only)::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/city_variants.py --work /tmp/v8 \\
@@ -34,42 +38,78 @@ def _variant(text: str) -> tuple[str, dict]:
         raise SystemExit(f"--variants {text!r}: the options after '=' must be a JSON object ({e.msg})") from None
 
 
-def run_town(path: Path, n: int, variants: dict[str, dict]) -> dict[str, list[dict]]:
-    """Rows (id, cpu s, error m) of every variant on the first ``n`` samples of one dataset."""
+def base_package(rev: str) -> str:
+    """Export git revision ``rev``'s ``bevclassic`` as package ``bevbase`` into a temporary folder
+    on ``sys.path``; its own absolute module names (the registry's, the localizer's) are renamed."""
+    import atexit
+    import io
+    import shutil
+    import subprocess
+    import tarfile
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    tar = subprocess.run(["git", "-C", str(root), "archive", rev, "bevclassic"], check=True,
+                         capture_output=True).stdout
+    out = Path(tempfile.mkdtemp(prefix="bevbase-"))
+    atexit.register(shutil.rmtree, out, True)
+    with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+        t.extractall(out, filter="data")
+    pkg = out / "bevbase"
+    (out / "bevclassic").rename(pkg)
+    for f in pkg.rglob("*.py"):
+        text = f.read_text()
+        if '"bevclassic.' in text:
+            f.write_text(text.replace('"bevclassic.', '"bevbase.'))
+    sys.path.insert(0, str(out))
+    return "bevbase"
+
+
+def run_town(path: Path, n: int, variants: dict[str, dict],
+             package: dict[str, str] | None = None) -> dict[str, list[dict]]:
+    """Rows (id, cpu s, error m) of every variant on the first ``n`` samples of one dataset;
+    ``package``: the package each variant's code comes from (default ``bevclassic``)."""
+    import importlib
+
     import cv2
 
     cv2.setNumThreads(1)
     from bench_city import whole_map_grid
-    from bevclassic.dataset import Dataset
-    from bevclassic.localizer import Localizer, load_inputs
-    from bevclassic.presets import preset
 
-    ds = Dataset(path)
-    samples = list(ds)[:n]
-    full = ds.load_map(samples[0].map)
+    package = {name: (package or {}).get(name, "bevclassic") for name in variants}
+    mods = {p: {m: importlib.import_module(f"{p}.{m}") for m in ("dataset", "localizer", "presets")}
+            for p in sorted(set(package.values()))}
+    data = {}
+    for p, m in mods.items():
+        ds = m["dataset"].Dataset(path)
+        samples = list(ds)[:n]
+        data[p] = (ds, samples, ds.load_map(samples[0].map))
     locs = {}
     for name, opts in variants.items():
-        cfg = preset("fast")
+        cfg = mods[package[name]]["presets"].preset("fast")
         # whole-map variants use the place search at any area; window variants never see one
         cfg["retriever"]["options"] = {"place_search_min_km2": 0.0, **opts}
-        locs[name] = Localizer(cfg)
-    # variants share a map index exactly when the options it is built from agree
+        locs[name] = mods[package[name]]["localizer"].Localizer(cfg)
+    # variants share a map index exactly when their code and the options it is built from agree
     # (PyramidRetriever.index_config: every option but the query-only ones); a window variant is
     # searched on the index of its own options too
     indexes: dict[str, object] = {}
     index_of = {}
     for name in variants:
-        key = json.dumps(locs[name].retriever.index_config(), sort_keys=True, default=str)
+        key = package[name] + json.dumps(locs[name].retriever.index_config(), sort_keys=True, default=str)
         if key not in indexes:
-            indexes[key] = locs[name].retriever.prepare_map(full)
+            indexes[key] = locs[name].retriever.prepare_map(data[package[name]][2])
         index_of[name] = indexes[key]
+    _, samples, full = next(iter(data.values()))  # every package reads the same samples and map
     whole = whole_map_grid(full.frame.bounds)
     views: dict = {}
     rows: dict[str, list[dict]] = {k: [] for k in variants}
     names = list(variants)
-    for qi, s in enumerate(samples):
-        inputs, history = load_inputs(ds, s)
+    for qi in range(len(samples)):
         for name in names[qi % len(names):] + names[:qi % len(names)]:
+            ds, samples, full = data[package[name]]
+            s = samples[qi]
+            inputs, history = mods[package[name]]["localizer"].load_inputs(ds, s)
             loc = locs[name]
             grid, window = (ds.grid(s), None) if name.startswith("window") else (whole, full)
             window = full.crop(grid.window) if window is None else window
@@ -120,16 +160,26 @@ def main(argv=None) -> int:
     ap.add_argument("--towns", nargs="+", required=True, help="SEED:SIDE_M:QUERIES, tuning seeds < 100")
     ap.add_argument("--variants", nargs="+", required=True, help="NAME=JSON retriever options; NAME window*: the 500 m window")
     ap.add_argument("--json", type=Path, help="also write every row here")
+    ap.add_argument("--base", metavar="REV", help="git revision whose code runs the variants written base:NAME=JSON")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _common import tuning_towns
 
-    variants = dict(_variant(v) for v in a.variants)
+    variants, package = {}, {}
+    for v in a.variants:
+        from_base = v.startswith("base:")
+        if from_base and not a.base:
+            raise SystemExit(f"--variants {v!r}: a base: variant needs --base REV")
+        name, opts = _variant(v[len("base:"):] if from_base else v)
+        variants[name] = opts
+        package[name] = "bevbase" if from_base else "bevclassic"
+    if a.base:
+        base_package(a.base)
     pooled: dict[str, list[dict]] = {k: [] for k in variants}
     everything = {}
     for seed, side, n, d in tuning_towns(a.work, a.towns):
         spec = f"{seed}:{side}:{n}"
-        rows = run_town(d, n, variants)
+        rows = run_town(d, n, variants, package)
         everything[spec] = rows
         print(f"town seed {seed}, {side} m, {n} queries")
         print("\n".join(summary(rows)), flush=True)
