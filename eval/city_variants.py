@@ -7,7 +7,8 @@ process so that the machine's load hits them alike; ``window`` variants search t
 pooled: R@1m count, median CPU ms (retrieve + align + integrity, ``time.process_time``), that
 median over the window variant's, and the queries won / lost against the first whole-map variant.
 
-With ``--base REV`` a variant written ``base:NAME=JSON`` runs the code of git revision ``REV``
+``--report DATASET:QUERIES`` adds existing whole-town datasets of any seed (held out): for
+reporting settings already chosen, never for choosing them. With ``--base REV`` a variant written ``base:NAME=JSON`` runs the code of git revision ``REV``
 (its ``bevclassic`` exported as a package ``bevbase``) in the same process, so that a code change
 is timed against the code before it query by query, as a settings change is.
 
@@ -156,8 +157,11 @@ def summary(rows: dict[str, list[dict]]) -> list[str]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--work", type=Path, required=True, help="town datasets (reused)")
-    ap.add_argument("--towns", nargs="+", required=True, help="SEED:SIDE_M:QUERIES, tuning seeds < 100")
+    ap.add_argument("--work", type=Path, help="the tuning towns' datasets (written when missing, reused)")
+    ap.add_argument("--towns", nargs="+", default=[], help="SEED:SIDE_M:QUERIES, tuning seeds < 100")
+    ap.add_argument("--report", nargs="+", default=[], metavar="DATASET:QUERIES",
+                    help="existing whole-town datasets of any seed (held out), to report on settings "
+                         "already chosen")
     ap.add_argument("--variants", nargs="+", required=True, help="NAME=JSON retriever options; NAME window*: the 500 m window")
     ap.add_argument("--json", type=Path, help="also write every row here")
     ap.add_argument("--base", metavar="REV", help="git revision whose code runs the variants written base:NAME=JSON")
@@ -173,15 +177,24 @@ def main(argv=None) -> int:
         name, opts = _variant(v[len("base:"):] if from_base else v)
         variants[name] = opts
         package[name] = "bevbase" if from_base else "bevclassic"
+    if not a.towns and not a.report:
+        raise SystemExit("give --towns (tuning) or --report (held-out datasets)")
+    if a.towns and a.work is None:
+        raise SystemExit("--towns needs --work (where the tuning towns are written)")
     if a.base:
         base_package(a.base)
+    towns = [(f"seed {seed}, {side} m", f"{seed}:{side}:{n}", n, d) for seed, side, n, d in tuning_towns(a.work, a.towns)]
+    for spec in a.report:
+        path, _, n = spec.rpartition(":")
+        if not path or not n.isdigit() or not (Path(path) / "samples.jsonl").is_file():
+            raise SystemExit(f"--report {spec!r}: expected DATASET:QUERIES with DATASET a dataset folder")
+        towns.append((f"{path} (held out)", spec, int(n), Path(path)))
     pooled: dict[str, list[dict]] = {k: [] for k in variants}
     everything = {}
-    for seed, side, n, d in tuning_towns(a.work, a.towns):
-        spec = f"{seed}:{side}:{n}"
+    for label, spec, n, d in towns:
         rows = run_town(d, n, variants, package)
         everything[spec] = rows
-        print(f"town seed {seed}, {side} m, {n} queries")
+        print(f"town {label}, {n} queries")
         print("\n".join(summary(rows)), flush=True)
         for k in variants:
             pooled[k] += rows[k]
