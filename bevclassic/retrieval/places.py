@@ -100,14 +100,14 @@ class PlaceIndex:
         m = len(self.xy)
         if phase_weight > 0 and 0 < pool < m and q.rings > 0:
             part, d2 = self._nearest(q, pool)
-            d2 = d2 + phase_weight * self.phase_distances(q, part)
         else:
             d2 = self.distances(q.mag, q.rings)
             part = np.arange(m)
-            if phase_weight > 0 and pool > 0 and m > 0:
-                if pool < m:
-                    part = np.argpartition(d2, pool - 1)[:pool]
-                d2 = d2[part] + phase_weight * self.phase_distances(q, part)
+            if phase_weight > 0 and 0 < pool < m:  # no ring observed: every distance ties
+                part = np.argpartition(d2, pool - 1)[:pool]
+                d2 = d2[part]
+        if phase_weight > 0 and pool > 0 and m > 0:
+            d2 = d2 + phase_weight * self.phase_distances(q, part)
         blocks = self._blocks(block_m)[part]
         m = len(d2)
         take = min(m, 32 * n)
@@ -140,13 +140,21 @@ class PlaceIndex:
         mags = np.abs(c).reshape(len(idx), -1) @ np.abs(q.coef).reshape(-1)
         return 2.0 * np.maximum(mags - prof.max(1), 0.0)
 
-    def distances(self, q: np.ndarray, rings: int) -> np.ndarray:
-        """(N,) squared distance of every place to descriptor ``q`` over its first ``rings`` rings."""
+    def distances(self, q: np.ndarray, rings: int, idx: np.ndarray | None = None) -> np.ndarray:
+        """(N,) squared distance of every place (or ``(len(idx),)`` of the places ``idx``) to
+        descriptor ``q`` over its first ``rings`` rings."""
         cols, flat = self._described()
+        qv = self._ring_vector(q, rings)
+        norms = self._cache["norms"][:, rings]
+        if idx is not None:
+            norms, flat = norms[idx], flat[idx]
+        return norms - 2.0 * (flat @ qv[cols]) + float(qv @ qv)
+
+    def _ring_vector(self, q: np.ndarray, rings: int) -> np.ndarray:
+        """Descriptor ``q`` over its first ``rings`` rings (the others 0), flattened like a place's."""
         qm = np.zeros(self.desc.shape[1:], np.float32)
         qm[:, :rings] = q[:, :rings]
-        qv = qm.reshape(-1)
-        return self._cache["norms"][:, rings] - 2.0 * (flat @ qv[cols]) + float(qv @ qv)
+        return qm.reshape(-1)
 
     def _described(self) -> tuple[np.ndarray, np.ndarray]:
         """The described dimensions (flat indices) and a contiguous (N, D') copy of the places'
@@ -192,25 +200,17 @@ class PlaceIndex:
             shrunk = np.einsum("nk,nk->n", proj, proj) * np.float32(1 - 1e-4)
             self._cache[key] = (mu32, b32, proj, shrunk)
         mu, basis, proj, shrunk = self._cache[key]
-        qm = np.zeros(self.desc.shape[1:], np.float32)
-        qm[:, :rings] = q.mag[:, :rings]
-        qv = qm.reshape(-1)
-        qc = qv[cols]
-        z = (qc - mu) @ basis
+        qv = self._ring_vector(q.mag, rings)
+        z = (qv[cols] - mu) @ basis
         zz, qq = float(z @ z), float(qv @ qv)
         lb = shrunk - 2.0 * (proj @ z) + zz
-        norms = self._cache["norms"][:, rings]
-
-        def exact(idx):
-            return norms[idx] - 2.0 * (flat[idx] @ qc) + qq
-
         m = len(lb)
         first = np.sort(np.argpartition(lb, 2 * k - 1)[:2 * k]) if 2 * k < m else np.arange(m)
-        t = float(np.partition(exact(first), k - 1)[k - 1])
+        t = float(np.partition(self.distances(q.mag, rings, first), k - 1)[k - 1])
         cand = np.flatnonzero(lb <= t + 1e-4 * (zz + qq + abs(t)))
         if len(cand) < k:  # only if the rounding room were too small: measure every place
             cand = np.arange(m)
-        d = exact(cand)
+        d = self.distances(q.mag, rings, cand)
         keep = np.argpartition(d, k - 1)[:k]
         return cand[keep], d[keep]
 
