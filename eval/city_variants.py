@@ -107,10 +107,11 @@ def run_town(path: Path, n: int, variants: dict[str, dict],
     rows: dict[str, list[dict]] = {k: [] for k in variants}
     names = list(variants)
     for qi in range(len(samples)):
+        loaded = {p: m["localizer"].load_inputs(data[p][0], data[p][1][qi]) for p, m in mods.items()}
         for name in names[qi % len(names):] + names[:qi % len(names)]:
             ds, samples, full = data[package[name]]
             s = samples[qi]
-            inputs, history = mods[package[name]]["localizer"].load_inputs(ds, s)
+            inputs, history = loaded[package[name]]
             loc = locs[name]
             grid, window = (ds.grid(s), None) if name.startswith("window") else (whole, full)
             window = full.crop(grid.window) if window is None else window
