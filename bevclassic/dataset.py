@@ -576,6 +576,10 @@ class Dataset:
         res = sample.query_resolution_m
         for r in sorted(resolutions_m, reverse=True):  # the coarsest is the strictest
             f = r / res
+            if f < 1 - 1e-6:  # block-averaging cannot make pixels finer (and round(f) = 0 divided by zero)
+                raise DatasetError(f"the localizer's retriever works at {r:g} m pixels, finer than the query's "
+                                   f"{res:g} m pixels ({png.name}); pick a retriever resolution that is a "
+                                   f"whole multiple of {res:g} m", **where)
             if abs(f - round(f)) > 1e-6 or h % round(f) or w % round(f):
                 raise DatasetError(f"query {png.name} is {w} x {h} px at {res:g} m/px ({w * res:g} m x "
                                    f"{h * res:g} m); the localizer's retriever block-averages it to "

@@ -249,6 +249,19 @@ PROBES = [
     ("validate --preset nope", lambda r: None, "validate --preset nope", 2, ["unknown preset 'nope'"]),
     ("validate --set NaN", lambda r: None, "validate --set retriever.options.fine_resolution=NaN", 2,
      ["retriever[pyramid].fine_resolution: nan is out of range"]),
+    # probe12: a retriever finer than the query (was a ZeroDivisionError traceback)
+    ("coarse_resolution 1e-9, eval", lambda r: None, "eval --set retriever.options.coarse_resolution=1e-9", 1,
+     [f"{S}:1", "key 'query'", "finer than the query's 0.5 m pixels"]),
+    ("coarse_resolution 0.2, validate", lambda r: None, "validate --set retriever.options.coarse_resolution=0.2",
+     1, [f"{S}:1", "key 'query'", "finer than the query's 0.5 m pixels"]),
+    # probe12: cells finer than a map pixel (was a 74.5 GiB allocation per sample, each an error row)
+    ("grid_cells 100000, eval", header(grid_cells=100000), "eval", 1,
+     ["dataset.json", "key 'grid_cells'", "finer than the map's 0.5 m pixels"]),
+    ("grid_cells 100000, validate", header(grid_cells=100000), "validate", 1,
+     ["dataset.json", "key 'grid_cells'", "finer than the map's 0.5 m pixels"]),
+    ("cell_m 1e-9, eval", lambda r: (r / "dataset.json").write_text(json.dumps(
+        {k: v for k, v in json.loads((r / "dataset.json").read_text()).items() if k != "grid_cells"}
+        | {"cell_m": 1e-9})), "eval", 1, ["dataset.json", "key 'cell_m'", "finer than the map's 0.5 m pixels"]),
 ]
 
 
@@ -367,6 +380,8 @@ def test_train_config_built_in_code_is_checked_too():
     (['{"id": 7}'], r":1, key 'id'"),
     (['[]'], r":1: each line must be a JSON object"),
     (['{"id": "a", "ok": "yes"}'], r":1, key 'ok'"),
+    (['{"id": "a", "hypotheses": {}}'], r":1, key 'hypotheses': must be a list"),   # probe12: was no hypotheses
+    (['{"id": "a", "hypotheses": 0}'], r":1, key 'hypotheses': must be a list"),
 ], ids=lambda v: v[0][:40] if isinstance(v, list) else None)
 def test_bad_prediction_lines_name_file_line_and_key(tmp_path, lines, match):
     p = tmp_path / "predictions.jsonl"
@@ -441,3 +456,85 @@ def test_synth_window_checks_are_one_line_errors(tmp_path, capsys, argv, fragmen
     err = capsys.readouterr().err
     assert fragment in err and "Traceback" not in err
     assert not (tmp_path / "d" / "samples.jsonl").exists()
+
+
+# --- probe12 ------------------------------------------------------------------------------
+def test_a_map_above_the_raster_limit_stops_eval_before_any_sample(tmp_path, capsys, monkeypatch):
+    """Every sample would decode the map and fail: eval stops in its preflight (it wrote one
+    error row per sample before), validate reports it once."""
+    root = _hand_made(tmp_path / "ds")
+    monkeypatch.setenv("BEVCLASSIC_MAX_RASTER_MB", "0.5")  # the 600 x 400 map needs ~1.6 MiB
+    out = tmp_path / "run"
+    assert main(["eval", str(root), "--out", str(out), "--quiet", "--no-plots"]) == 1
+    err = capsys.readouterr().err
+    assert "town.png" in err and "0.5 MiB raster limit" in err and "Traceback" not in err, err
+    assert not (out / "predictions.jsonl").exists()
+    assert main(["validate", str(root), "--shallow"]) == 1
+    assert "0.5 MiB raster limit" in capsys.readouterr().err
+
+
+def _predictions(tmp_path, lines):
+    p = tmp_path / "predictions.jsonl"
+    p.write_text("".join(json.dumps(ln) + "\n" for ln in lines))
+    return p
+
+
+@pytest.mark.parametrize("cell", [[10, 5], [-1, 5], [5, 10]])
+def test_a_cell_outside_the_grid_is_an_error_naming_file_line_and_key(tmp_path, cell):
+    """s0's grid is 10 x 10 with the truth in (5, 5): [-1, 5] scored as a top-3x3 miss and
+    [10, 5] as a plain miss, silently; now it names the prediction's line."""
+    from bevclassic.metrics import score_files
+
+    root = _hand_made(tmp_path / "ds")
+    pose = {"x": 1100.0, "y": 2100.0, "yaw": 0.0}
+    p = _predictions(tmp_path, [{"id": "s1", "cell": [5, 5], "pose": pose},
+                                {"id": "s0", "cell": cell, "pose": pose}])
+    with pytest.raises(InputError, match=r"predictions\.jsonl:2, key 'cell': .*outside the sample's 10 x 10 grid"):
+        score_files(root, p)
+    p = _predictions(tmp_path, [{"id": "s0", "cell": [5, 5], "pose": pose}])
+    assert score_files(root, p)["splits"]["overall"]["top1x1"] == 0.5  # s1 has no line: a miss
+
+
+def test_predictions_of_another_dataset_are_an_error_not_all_misses(tmp_path):
+    from bevclassic.metrics import score_files
+
+    root = _hand_made(tmp_path / "ds")
+    pose = {"x": 1100.0, "y": 2100.0, "yaw": 0.0}
+    p = _predictions(tmp_path, [{"id": "s0", "cell": [5, 5], "pose": pose},
+                                {"id": "synth0_00001", "cell": [5, 5], "pose": pose}])
+    with pytest.raises(InputError, match=r"predictions\.jsonl:2, key 'id': no sample 'synth0_00001' in "):
+        score_files(root, p)
+
+
+@pytest.mark.parametrize("query,fragment", [
+    (-np.ones((6, 200, 200), np.float32), r"values in \[0, 1\], got -1"),      # was a 'no structure' decline
+    (np.full((6, 200, 200), 255, np.uint8), r"values in \[0, 1\], got .*255"),  # a 0/255 stack
+    (np.full((200, 200), 0xC0, np.uint8), r"sets bits above the 6 classes"),     # was read as empty
+])
+def test_api_refuses_query_values_outside_the_format(query, fragment):
+    import bevclassic as bc
+
+    with pytest.raises(ValueError, match=fragment):
+        bc.as_query(query)
+    with pytest.raises(ValueError, match=fragment.replace("got", "got")):
+        bc.as_map(query, resolution=0.5, bounds=(0, 0, 100, 100))
+
+
+def test_a_point_cloud_of_strings_is_an_error_not_a_traceback(tmp_path, capsys):
+    np.save(tmp_path / "s.npy", np.array([["a", "b", "c"]] * 60))
+    assert main(["bev", str(tmp_path / "s.npy"), "--out", str(tmp_path / "bev")]) == 1
+    err = capsys.readouterr().err
+    assert "s.npy" in err and "numbers" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("point", [["0", "0"], [True, False]])
+def test_geojson_coordinates_must_be_numbers(tmp_path, point):
+    from bevclassic.vector.geojson import read_geojson
+
+    ring = [point, [100, 0], [100, 100], [0, 100], [0, 0]]
+    p = tmp_path / "m.geojson"
+    p.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
+    with pytest.raises(InputError, match=r"m\.geojson, key 'features\[0\]': .*not numbers"):
+        read_geojson(p)
