@@ -30,7 +30,7 @@ from ._io import load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
-from .raster import CLASSES, BEVRaster, MapRaster, read_bitmask_png, write_bitmask_png
+from .raster import CLASSES, BEVRaster, MapRaster, check_raster_size, read_bitmask_png, write_bitmask_png
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
@@ -539,7 +539,8 @@ class Dataset:
 
     # -- dataset-wide checks ----------------------------------------------------------------
     def _check_map_header(self, map_rel: str, frame: MapFrame) -> None:
-        """The map PNG is 8-bit single-channel and as large as its sidecar says (header only)."""
+        """The map PNG is 8-bit single-channel, as large as its sidecar says and within the raster-size
+        limit (header only)."""
         png = self.root / map_rel
         if not png.is_file():
             raise DatasetError(f"map raster not found: {png}", file=png)
@@ -551,6 +552,8 @@ class Dataset:
             raise DatasetError(f"raster is {w} x {h} px but its sidecar bounds at {frame.resolution} m/px "
                                f"need {frame.shape[1]} x {frame.shape[0]} ({png.with_suffix('.json').name})",
                                file=png)
+        # every sample decodes the whole map: a map above the raster limit is a dataset-wide error
+        check_raster_size((h, w), len(self.classes) + 1, 1.0, what=f"bitmask {png}", file=png)
 
     def check_map(self, map_rel: str, *, sample: Sample | None = None, decode: bool = False) -> MapFrame:
         """Sidecar and PNG header of one map (and, with ``decode``, its pixels' class bits)."""
