@@ -488,6 +488,7 @@ class Dataset:
         """The sample's search grid: its window (default: the whole map) cut into
         ``grid_cells x grid_cells`` cells, or into cells of ``cell_m`` when the header has it."""
         bounds = self.window_bounds(sample)
+        self._check_cell_size(sample, bounds)
         if self.header.cell_m is None:
             return SearchGrid(bounds, self.header.grid_cells)
         try:
@@ -496,6 +497,23 @@ class Dataset:
             where = (dict(file=self.root / "samples.jsonl", line=sample.line, key="window") if sample.window
                      else dict(file=self.path(sample.map).with_suffix(".json"), key="bounds"))
             raise DatasetError(f"{e} (dataset.json cell_m)", **where) from None
+
+    def _check_cell_size(self, sample: Sample, bounds) -> None:
+        """Cells at least one map pixel wide: finer cells mean nothing, and the per-cell arrays
+        (rows x cols scores) would grow without bound (grid_cells 100000: 74.5 GiB per sample)."""
+        res = self.map_frame(sample.map, sample=sample).resolution
+        where = dict(file=self.root / "dataset.json")
+        if self.header.cell_m is not None:
+            if self.header.cell_m < res * (1 - 1e-9):
+                raise DatasetError(f"cells of {self.header.cell_m:g} m are finer than the map's {res:g} m pixels "
+                                   f"({sample.map})", key="cell_m", **where)
+            return
+        n = self.header.grid_cells
+        w, h = bounds[2] - bounds[0], bounds[3] - bounds[1]
+        if min(w, h) / n < res * (1 - 1e-9):
+            raise DatasetError(f"{n} x {n} cells cut the {w:g} m x {h:g} m window of samples.jsonl:{sample.line} "
+                               f"into cells of {min(w, h) / n:g} m, finer than the map's {res:g} m pixels "
+                               f"({sample.map})", key="grid_cells", **where)
 
     def load_window(self, sample: Sample) -> tuple[MapRaster, SearchGrid]:
         """The map crop covering the sample's search window, and the window's grid."""
@@ -611,6 +629,8 @@ class Dataset:
                 if first_map and frame.shape[0] * frame.shape[1] <= PREFLIGHT_MAP_PX:
                     read_bitmask_png(self.root / s.map, len(self.classes))  # decoded, checked, dropped
                 first_map = False
+            # a header whose cells are finer than the map's pixels fails every sample of that window size
+            self._check_cell_size(s, s.window or self._frames[s.map].bounds)
         first = next((s for s in samples if s.query is not None and (self.root / s.query).is_file()), None)
         if first is not None:
             self.load_query(first)
@@ -653,7 +673,7 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 except (DatasetError, InputError) as e:
                     bad_maps[s.map] = [e, 1]
                     continue
-            ds.window_bounds(s)
+            ds.grid(s)  # the window inside the map, and cut into cells the header allows
             if deep and s.query is not None:
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
