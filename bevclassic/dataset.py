@@ -858,8 +858,9 @@ class Prediction:
         p_2m = d.get("p_2m")
         if p_2m is not None:
             p_2m = _probability(p_2m, key="p_2m", **where)
-        hyps = d.get("hypotheses") or []
-        if not isinstance(hyps, list):
+        hyps = d.get("hypotheses")
+        hyps = [] if hyps is None else hyps
+        if not isinstance(hyps, list):  # {} or 0 too: not "no hypotheses"
             raise InputError(f"must be a list, got {type(hyps).__name__}", key="hypotheses", **where)
         hypotheses = []
         for i, h in enumerate(hyps):

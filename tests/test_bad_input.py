@@ -259,6 +259,9 @@ PROBES = [
      ["dataset.json", "key 'grid_cells'", "finer than the map's 0.5 m pixels"]),
     ("grid_cells 100000, validate", header(grid_cells=100000), "validate", 1,
      ["dataset.json", "key 'grid_cells'", "finer than the map's 0.5 m pixels"]),
+    ("cell_m 333 on 500 m windows, validate", lambda r: (r / "dataset.json").write_text(json.dumps(
+        {k: v for k, v in json.loads((r / "dataset.json").read_text()).items() if k != "grid_cells"}
+        | {"cell_m": 333})), "validate", 1, [f"{S}:1", "key 'window'", "not a whole multiple of cell_m 333 m"]),
     ("cell_m 1e-9, eval", lambda r: (r / "dataset.json").write_text(json.dumps(
         {k: v for k, v in json.loads((r / "dataset.json").read_text()).items() if k != "grid_cells"}
         | {"cell_m": 1e-9})), "eval", 1, ["dataset.json", "key 'cell_m'", "finer than the map's 0.5 m pixels"]),
