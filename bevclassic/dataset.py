@@ -815,6 +815,8 @@ class Prediction:
     extra: dict = field(default_factory=dict)
     p_2m: float | None = None
     hypotheses: tuple[Hypothesis, ...] = ()
+    #: where the line was read (file, 1-based line), for errors found when it is scored
+    source: tuple[str, int] | None = field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict:
         d: dict[str, Any] = {"id": self.id}
@@ -871,7 +873,8 @@ class Prediction:
                                          _probability(h.get("p_2m"), key=f"{key}.p_2m", **where)))
         extra = {k: v for k, v in d.items()
                  if k not in {"id", "cell", "pose", "score", "ok", "time_s", "p_2m", "hypotheses"}}
-        return cls(d["id"], cell, pose, float(score), ok, float(time_s), extra, p_2m, tuple(hypotheses))
+        return cls(d["id"], cell, pose, float(score), ok, float(time_s), extra, p_2m, tuple(hypotheses),
+                   (str(file), line) if file is not None else None)
 
 
 def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dict[str, Prediction]:

@@ -8,7 +8,9 @@ localizer's internals). Definitions, per ``dataset-format.md``:
   ``window`` (default: the whole map) cut into ``grid_cells x grid_cells`` cells,
   row 0 north, column 0 west; a point on the window's east/south far edge belongs
   to the last cell. The coarse answer is scored whenever ``cell`` is present
-  (even if the fine stage declined); a missing ``cell`` is a miss.
+  (even if the fine stage declined); a missing ``cell`` is a miss, one outside the grid
+  an error naming its predictions.jsonl line (as is, in :func:`score_files`, an id the
+  dataset does not hold: predictions of another dataset are not all misses).
 * Recall@d: fraction of all scored samples with ``ok`` true, a ``pose``, and
   ``hypot(dx, dy) <= d`` metres, d in 1, 2, 5, 10. Scaled recall: Recall at
   ``d * 200 / 30``. Heading recall@a: ``|wrap(yaw - true_yaw)| <= a`` degrees,
@@ -42,6 +44,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from .dataset import Dataset, Prediction, Sample, read_predictions
+from .errors import InputError
 from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid
 
@@ -127,6 +130,12 @@ def iou(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None = None, *,
 def score_sample(sample: Sample, grid: SearchGrid, pred: Prediction | None) -> SampleScore:
     """Score one sample (which must carry a ground-truth pose) against its prediction."""
     truth = sample.pose
+    if pred is not None and pred.cell is not None and not (0 <= pred.cell[0] < grid.rows
+                                                          and 0 <= pred.cell[1] < grid.cols):
+        # [-1, c] would count as a top-3x3 hit next to row 0; a 1-based cell as a plain miss
+        file, line = pred.source or (None, None)
+        raise InputError(f"cell {list(pred.cell)} is outside the sample's {grid.rows} x {grid.cols} grid "
+                         f"(rows and columns count from 0, row 0 north)", file=file, line=line, key="cell")
     true_cell = grid.cell_of(truth.xy) if grid.contains(truth.xy) else None
     cx = (grid.window[0] + grid.window[2]) / 2
     cy = (grid.window[1] + grid.window[3]) / 2
@@ -291,5 +300,13 @@ def score_files(dataset_dir: str | Path, predictions_path: str | Path, *,
                 ids: Iterable[str] | None = None) -> dict:
     """Re-score a run from its files: ``bevclassic``-independent inputs only."""
     ds = Dataset(dataset_dir)
-    metrics, _ = score(ds, read_predictions(predictions_path), ids=ids)
+    preds = read_predictions(predictions_path)
+    known = {s.id for s in ds}
+    unknown = [p for k, p in preds.items() if k not in known]
+    if unknown:  # predictions of another dataset would score as all misses
+        first = min(unknown, key=lambda p: p.source[1] if p.source else 0)
+        raise InputError(f"no sample {first.id!r} in {ds.root / 'samples.jsonl'} ({len(unknown)} of {len(preds)} "
+                         f"prediction ids are not in the dataset: predictions of another dataset?)",
+                         file=predictions_path, line=first.source[1] if first.source else None, key="id")
+    metrics, _ = score(ds, preds, ids=ids)
     return metrics
