@@ -27,11 +27,19 @@ def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
     if arr.ndim == 2:
         if arr.dtype != np.uint8:
             raise ValueError(f"{what}: a 2-D array must be a uint8 bitmask (bit i = class i), got {arr.dtype}")
+        if len(classes) < 8 and np.any(arr >> len(classes)):  # decoding would drop them: a wrong class list
+            raise ValueError(f"{what}: the bitmask sets bits above the {len(classes)} classes {tuple(classes)}")
         return decode_bitmask(arr, len(classes))
     if arr.ndim == 3:
         if arr.shape[0] != len(classes):
             raise ValueError(f"{what}: a (C, H, W) stack needs C = {len(classes)} layers (one per class of "
                              f"{tuple(classes)}), got {arr.shape[0]}")
+        if arr.dtype.kind not in "biuf":
+            raise ValueError(f"{what}: a (C, H, W) stack must hold numbers, got {arr.dtype}")
+        if arr.dtype != bool and arr.size:
+            lo, hi = float(np.min(arr)), float(np.max(arr))  # NaN propagates into both
+            if not (0.0 <= lo and hi <= 1.0):  # -1 read as "nothing there", 0/255 as certain
+                raise ValueError(f"{what}: a (C, H, W) stack must hold values in [0, 1], got {lo:g} to {hi:g}")
         return arr
     raise ValueError(f"{what}: expected an (H, W) uint8 bitmask or a (C, H, W) stack, got shape {arr.shape}")
 
@@ -43,7 +51,8 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float = 0.5, valid: n
     Parameters
     ----------
     query : BEVRaster, (H, W) uint8 bitmask or (C, H, W) array
-        Ego-centred, forward-up; values in [0, 1] for a float stack.
+        Ego-centred, forward-up; a stack holds values in [0, 1], a bitmask no bit above the
+        classes (either is refused otherwise).
     resolution : float
         Metres per pixel of ``query``.
     valid : (H, W) bool array, optional
@@ -62,7 +71,7 @@ def as_map(map_raster: MapRaster | np.ndarray, *, resolution: float | None = Non
     Parameters
     ----------
     map_raster : MapRaster, (H, W) uint8 bitmask or (C, H, W) array
-        North-up.
+        North-up; a stack holds values in [0, 1] (non-zero = the class is there).
     resolution : float
         Metres per pixel (required for an array).
     bounds : (x_min, y_min, x_max, y_max)
