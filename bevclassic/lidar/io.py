@@ -201,6 +201,9 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
 
 
 def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
+    for name, a in (("x, y, z", xyz), ("intensity", inten)):
+        if a is not None and np.asarray(a).dtype.kind not in "biuf":  # an .npy of strings converted or raised
+            raise InputError(f"{name} must be numbers, got dtype {np.asarray(a).dtype}", file=path)
     xyz = np.asarray(xyz, np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise InputError(f"expected (N, 3) point coordinates, got shape {xyz.shape}", file=path)
