@@ -181,6 +181,11 @@ class VectorMap:
 
 # --- constructors that validate and repair -------------------------------------------------
 def _coords(points, *, source, key, what) -> np.ndarray:
+    # JSON lists: float() would turn "12.5" and true into numbers without a word
+    if isinstance(points, list) and any(isinstance(v, (bool, str)) for p in points if isinstance(p, list)
+                                        for v in p):
+        raise InputError(f"{what} coordinates are not numbers (a string or true/false among them)",
+                         file=source, key=key)
     try:
         a = np.asarray(points, dtype=float)
     except (TypeError, ValueError):
