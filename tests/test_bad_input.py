@@ -541,3 +541,16 @@ def test_geojson_coordinates_must_be_numbers(tmp_path, point):
          "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
     with pytest.raises(InputError, match=r"m\.geojson, key 'features\[0\]': .*not numbers"):
         read_geojson(p)
+
+
+def test_osm_lanes_out_of_range_is_noted_like_a_bad_width(tmp_path):
+    """lanes=100000 (or "2;3") silently fell back to the class's width; width=-5 was noted."""
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / "m.osm"
+    p.write_text("<?xml version='1.0'?><osm version='0.6'>"
+                 "<node id='1' lat='49.0' lon='8.4'/><node id='2' lat='49.0' lon='8.401'/>"
+                 "<way id='10'><nd ref='1'/><nd ref='2'/><tag k='highway' v='residential'/>"
+                 "<tag k='lanes' v='100000'/></way></osm>")
+    notes = read_vector_map(p, "osm").notes
+    assert any("ignored lanes='100000' (not 1..12): 1x" in n for n in notes), notes

@@ -122,12 +122,18 @@ def _width(tags, key, notes, where) -> float | None:
     return w
 
 
-def _lanes(tags) -> int | None:
-    try:
-        n = int(tags.get("lanes", ""))
-    except ValueError:
+def _lanes(tags, notes) -> int | None:
+    v = tags.get("lanes")
+    if v is None:
         return None
-    return n if 1 <= n <= 12 else None
+    try:
+        n = int(v)
+    except ValueError:
+        n = None
+    if n is None or not 1 <= n <= 12:  # the class's width is used instead: said, as for width
+        notes[f"ignored lanes={v!r} (not 1..12)"] = notes.get(f"ignored lanes={v!r} (not 1..12)", 0) + 1
+        return None
+    return n
 
 
 def _oneway(tags, hw) -> int:
@@ -256,7 +262,7 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
                 else:
                     crossings_w.append((wid, lonlat))
             elif hw in ROAD_WIDTH_M:
-                lanes = _lanes(tags)
+                lanes = _lanes(tags, notes)
                 oneway = _oneway(tags, hw)
                 width = _width(tags, "width", notes, wid)
                 if width is None and lanes is not None:
