@@ -554,3 +554,25 @@ def test_osm_lanes_out_of_range_is_noted_like_a_bad_width(tmp_path):
                  "<tag k='lanes' v='100000'/></way></osm>")
     notes = read_vector_map(p, "osm").notes
     assert any("ignored lanes='100000' (not 1..12): 1x" in n for n in notes), notes
+
+
+def test_localize_refuses_a_folder_it_did_not_write(tmp_path, capsys):
+    """localize --out wrote composite.png, query.png ... over a user's files (and into an eval run
+    folder); now a non-empty folder without bundle.json is refused before any work, and its own
+    bundle folder is rewritten."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=1, seed=2)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "composite.png").write_text("my picture")
+    argv = ["localize", str(root), "--id", "s000", "-q", *PLANTED_SET]
+    assert main([*argv, "--out", str(mine)]) == 1
+    err = capsys.readouterr().err
+    assert "is not a localize bundle" in err and "composite.png" in err and "Traceback" not in err, err
+    assert (mine / "composite.png").read_text() == "my picture" and len(list(mine.iterdir())) == 1
+    bundle = tmp_path / "bundle"
+    assert main([*argv, "--out", str(bundle)]) == 0
+    assert main([*argv, "--out", str(bundle)]) == 0  # its own folder: written again

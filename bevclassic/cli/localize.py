@@ -20,6 +20,9 @@ def add_arguments(p):
 
 def run(args) -> int:
     check_out_dir(args.out)  # before any work
+    from ..debug import check_bundle_folder
+
+    check_bundle_folder(args.out)
     from ..config import parse_overrides
     from ..dataset import Dataset
     from ..debug import write_bundle
