@@ -104,6 +104,20 @@ def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     return path
 
 
+def check_own_folder(path: str | Path, marker: str, what: str) -> None:
+    """Refuse an existing, non-empty folder without ``marker`` (the file a command writes
+    last): the command's files would overwrite someone's (composite.png, bev.png, ...) or
+    mix into another command's folder. Raises :class:`InputError` naming the folder."""
+    path = Path(path)
+    if not path.is_dir() or (path / marker).is_file():
+        return
+    entries = sorted(p.name for p in path.iterdir())
+    if entries:
+        shown = ", ".join(entries[:5]) + (" ..." if len(entries) > 5 else "")
+        raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {shown}); use a new "
+                         f"or empty folder", file=path)
+
+
 def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be written as a file: not a folder, and its
     folder (or the nearest existing parent of it) writable. Raises :class:`InputError`."""

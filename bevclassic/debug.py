@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from ._io import check_own_folder
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, heat,
@@ -185,30 +185,17 @@ def _matches_picture(alignment, result: LocalizationResult, window) -> np.ndarra
     return canvas
 
 
-def check_bundle_folder(out: str | Path) -> None:
-    """Refuse an existing, non-empty folder without ``bundle.json``: the bundle's pictures
-    (composite.png, query.png, ...) would overwrite someone's files or mix into an eval run."""
-    out = Path(out)
-    if not out.is_dir() or (out / "bundle.json").is_file():
-        return
-    entries = sorted(p.name for p in out.iterdir())
-    if entries:
-        shown = ", ".join(entries[:5]) + (" ..." if len(entries) > 5 else "")
-        raise InputError(f"folder is not empty and is not a localize bundle (no bundle.json; it holds {shown}); "
-                         f"use a new or empty folder", file=out)
-
-
 def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path, *,
                  config_record: dict | None = None) -> dict:
     """Localize one sample and write its debugging bundle into ``out`` (new, empty, or an
-    earlier bundle's folder: see :func:`check_bundle_folder`).
+    earlier bundle's folder, see :func:`bevclassic._io.check_own_folder`).
 
     Returns the bundle's JSON content (also written to ``out/bundle.json``).
     """
     import cv2
 
     out = Path(out)
-    check_bundle_folder(out)
+    check_own_folder(out, "bundle.json", "localize bundle")
     out.mkdir(parents=True, exist_ok=True)
     sample = dataset[sample_id]
     result = localizer.localize_sample(dataset, sample, reuse_window=False)

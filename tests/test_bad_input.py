@@ -576,3 +576,22 @@ def test_localize_refuses_a_folder_it_did_not_write(tmp_path, capsys):
     bundle = tmp_path / "bundle"
     assert main([*argv, "--out", str(bundle)]) == 0
     assert main([*argv, "--out", str(bundle)]) == 0  # its own folder: written again
+
+
+def test_bev_refuses_a_folder_it_did_not_write(tmp_path, capsys):
+    """bev --out wrote bev.png, bev_color.png ... over a user's files; now refused, its own
+    folder (bev.json) rewritten."""
+    pts = np.random.default_rng(0).uniform(-20, 20, (500, 4)).astype(np.float32)
+    pts[:, 2] = 0.0
+    pts[:, 3] = 0.5
+    pts.tofile(tmp_path / "a.bin")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "bev.png").write_text("my picture")
+    argv = ["bev", str(tmp_path / "a.bin"), "--format", "kitti_bin", "-q"]
+    assert main([*argv, "--out", str(mine)]) == 1
+    err = capsys.readouterr().err
+    assert "is not a bev output folder" in err and "bev.png" in err, err
+    assert (mine / "bev.png").read_text() == "my picture"
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 0
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 0

@@ -122,13 +122,14 @@ def _load_input(args):
 
 
 def run(args) -> int:
-    from .._io import check_out_dir
+    from .._io import check_out_dir, check_own_folder
     from ..config import parse_overrides, to_mapping
     from ..raster import write_bitmask_png
     from ..registry import create
     from ..viz import colorize, save_rgb
 
     out = check_out_dir(args.out)
+    check_own_folder(out, "bev.json", "bev output folder")
     inputs, name = _load_input(args)
     options = parse_overrides(args.set)
     if args.history is not None:

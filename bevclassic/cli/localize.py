@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from .._io import check_out_dir
+from .._io import check_out_dir, check_own_folder
 
 
 def add_arguments(p):
@@ -20,9 +20,7 @@ def add_arguments(p):
 
 def run(args) -> int:
     check_out_dir(args.out)  # before any work
-    from ..debug import check_bundle_folder
-
-    check_bundle_folder(args.out)
+    check_own_folder(args.out, "bundle.json", "localize bundle")
     from ..config import parse_overrides
     from ..dataset import Dataset
     from ..debug import write_bundle
