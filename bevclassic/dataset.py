@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -35,7 +35,7 @@ from .raster import CLASSES, BEVRaster, MapRaster, check_raster_size, read_bitma
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
     "DatasetWriter", "Prediction", "Hypothesis", "read_predictions", "PredictionWriter", "validate_dataset",
-    "read_jsonl", "UnknownSampleError", "png_header", "sample_paths",
+    "read_jsonl", "UnknownSampleError", "png_header", "sample_paths", "DIGEST_KEY",
 ]
 
 FORMAT_NAME = "bevclassic-dataset"
@@ -552,6 +552,23 @@ class Dataset:
                                       f"history[{j}].query"), h.rel_pose)
                 for j, h in enumerate(sample.history)]
 
+    def digest(self, sample: Sample) -> str:
+        """A fingerprint of what a prediction of ``sample`` is made from: its samples.jsonl
+        line (not its line number) and the size and modification time of every file it names
+        (and of the map's sidecar). Stats only, no file is read: a run resumes a prediction
+        only while this is unchanged (a dataset rewritten in place keeps its ids)."""
+        import hashlib
+
+        h = hashlib.sha1(json.dumps(sample.to_dict(), sort_keys=True, separators=(",", ":"), default=str).encode())
+        rels = [rel for _, rel in sample_paths(sample)] + [os.path.splitext(sample.map)[0] + ".json"]
+        for rel in rels:
+            try:
+                st = os.stat(os.path.join(self._root_str, rel))
+                h.update(f"\0{rel}\0{st.st_size}\0{st.st_mtime_ns}".encode())
+            except OSError:
+                h.update(f"\0{rel}\0-".encode())
+        return h.hexdigest()[:16]
+
     def sensor_path(self, rel: str, *, key: str = "sensors", sample: Sample | None = None) -> Path:
         return self.resolve(rel, key=key, line=sample.line if sample else None)
 
@@ -910,18 +927,26 @@ def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dic
     return out
 
 
+#: key of a prediction line holding :meth:`Dataset.digest` of its sample (toolkit extension)
+DIGEST_KEY = "sample_digest"
+
+
 class PredictionWriter:
     """Append predictions one line at a time, flushed and synced, so a killed run loses
-    at most the line being written (which :func:`read_predictions` repairs)."""
+    at most the line being written (which :func:`read_predictions` repairs). ``digests``
+    ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None):
         self.path = Path(path)
+        self.digests = digests or {}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True)
                                             if self.path.exists() else {})
         self._f = open(self.path, "a", encoding="utf-8")
 
     def write(self, pred: Prediction) -> None:
+        if pred.id in self.digests:
+            pred = replace(pred, extra={**pred.extra, DIGEST_KEY: self.digests[pred.id]})
         self._f.write(json.dumps(pred.to_dict(), separators=(",", ":")) + "\n")
         self._f.flush()
         os.fsync(self._f.fileno())

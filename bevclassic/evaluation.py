@@ -48,7 +48,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text
-from .dataset import Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
+from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
 from .errors import ConfigError, DatasetError, InputError
 
 __all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",
@@ -409,15 +409,24 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
             tell(text)
         pred_path = out / PREDICTIONS_FILE
         wanted = {s.id for s in samples}
+        digests = {s.id: ds.digest(s) for s in samples}
         retry: set[str] = set()
         if pred_path.exists():
             earlier = read_predictions(pred_path, repair_torn_tail=True)
             retry = {k for k, p in earlier.items() if k in wanted and is_error(p)}
             if retry:
                 tell(f"re-trying {len(retry)} sample(s) whose earlier run ended in an error")
-                _drop_lines(pred_path, retry)
+            # a dataset rewritten in place keeps its ids: an old pose must not be scored against a new
+            # truth (lines written before digests existed carry none and are kept)
+            changed = {k for k, p in earlier.items() if k in wanted and k not in retry
+                       and p.extra.get(DIGEST_KEY, digests[k]) != digests[k]}
+            if changed:
+                tell(f"{len(changed)} sample(s) changed since their prediction was written (their samples.jsonl "
+                     f"line or a file they name): localizing them again")
+            if retry or changed:
+                _drop_lines(pred_path, retry | changed)
 
-        writer = PredictionWriter(pred_path)
+        writer = PredictionWriter(pred_path, digests=digests)
         t0 = time.perf_counter()
         try:
             done = {k for k in writer.done if k in wanted}

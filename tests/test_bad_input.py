@@ -595,3 +595,35 @@ def test_bev_refuses_a_folder_it_did_not_write(tmp_path, capsys):
     assert (mine / "bev.png").read_text() == "my picture"
     assert main([*argv, "--out", str(tmp_path / "b")]) == 0
     assert main([*argv, "--out", str(tmp_path / "b")]) == 0
+
+
+def test_resume_localizes_again_the_samples_that_changed_since_their_prediction(tmp_path, capsys):
+    """A dataset rewritten in place (synth --overwrite --town-size 800: same ids, new poses)
+    resumed every old prediction and scored it against the new truth (R@1m 100 % -> 0 %, no
+    word). Now a sample whose line or files changed is localized again, the others resume."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=4, seed=2)
+    out = tmp_path / "run"
+    argv = ["eval", str(root), "--out", str(out), "--quiet", "--no-plots", *PLANTED_SET]
+    assert main(argv) == 0
+    capsys.readouterr()
+    first = {ln for ln in (out / "predictions.jsonl").read_text().splitlines()}
+    lines = _lines(root)
+    lines[1]["pose"]["x"] += 50.0                                  # s001: new ground truth
+    _write_lines(root, lines)
+    q = root / lines[2]["query"]                                   # s002: its query file rewritten
+    q.write_bytes(q.read_bytes())
+    os.utime(q, ns=(1, 1))
+    assert main(argv) == 0
+    printed = capsys.readouterr()
+    assert "2 localized now, 2 resumed" in printed.out, printed
+    assert "2 sample(s) changed since their prediction was written" in printed.err, printed.err
+    ids = [json.loads(t)["id"] for t in (out / "predictions.jsonl").read_text().splitlines()]
+    assert sorted(ids) == ["s000", "s001", "s002", "s003"]
+    kept = {ln for ln in first if json.loads(ln)["id"] in ("s000", "s003")}
+    assert kept <= set((out / "predictions.jsonl").read_text().splitlines())  # byte for byte
+    assert main(argv) == 0
+    assert "0 localized now, 4 resumed" in capsys.readouterr().out
