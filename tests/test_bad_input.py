@@ -627,3 +627,26 @@ def test_resume_localizes_again_the_samples_that_changed_since_their_prediction(
     assert kept <= set((out / "predictions.jsonl").read_text().splitlines())  # byte for byte
     assert main(argv) == 0
     assert "0 localized now, 4 resumed" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("override,fragment", [
+    ({"marking_drop": "0.5"}, "marking_drop must be a number in [0, 1], got '0.5'"),  # was a '<=' TypeError
+    ({"occlusion_sectors": [3, 1]}, "occlusion_sectors must be [low, high] with 0 <= low <= high"),  # traceback
+    ({"spurious_radius_m": 5}, "spurious_radius_m must be [low, high]"),                 # traceback
+    ({"occlusion_blob_m": [5, -1]}, "occlusion_blob_m must be [low, high]"),             # traceback
+    ({"ego_footprint": "no"}, "ego_footprint must be true or false, got 'no'"),        # "no" was true
+    ({"morph_px": -3}, "morph_px must be a whole number >= 0, got -3"),                 # taken silently
+    ({"morph_px": 1.5}, "morph_px must be a whole number >= 0, got 1.5"),
+    ({"marking_piece_m": 0}, "marking_piece_m must be a positive number, got 0"),
+    ({"jitter_scale_px": 0}, "jitter_scale_px must be a positive number, got 0"),
+], ids=lambda v: next(iter(v)) if isinstance(v, dict) else None)
+def test_synth_level_file_fields_are_checked_by_name(tmp_path, capsys, override, fragment):
+    level = tmp_path / "level.json"
+    level.write_text(json.dumps({"base": "noisy", **override}))
+    out = tmp_path / "d"
+    with pytest.raises(SystemExit) as e:  # an argparse type error: usage, exit 2
+        main(["synth", "--out", str(out), "--samples", "2", "-q", "--level", str(level)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "level.json" in err and "Traceback" not in err, err
+    assert not out.exists()

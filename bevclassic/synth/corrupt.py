@@ -102,16 +102,41 @@ class CorruptionLevel:
     ego_footprint: bool = False
 
     def __post_init__(self):
+        # every field by name: a level file's "0.5" or "no" must not become a traceback or true
+        def number(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
+                raise ValueError(f"{name} must be a number, got {v!r}")
+            return v
+
+        if not isinstance(self.name, str):
+            raise ValueError(f"name must be a string, got {self.name!r}")
         for name in ("marking_drop", "small_area_drop"):
             v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must be a probability in [0, 1], got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be a number in [0, 1], got {v!r}")
         for name in ("jitter_px", "spurious_blobs", "false_dashes", "erase_blobs", "occlusion_blobs",
                      "range_wobble"):
-            if getattr(self, name) < 0:
+            if number(name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.range_m <= 0 or self.marking_range_m <= 0:
-            raise ValueError("range_m and marking_range_m must be positive")
+        for name in ("jitter_scale_px", "marking_piece_m", "range_m", "marking_range_m"):  # inf: unlimited
+            if number(name) <= 0:
+                raise ValueError(f"{name} must be a positive number, got {getattr(self, name)!r}")
+        for name in ("morph_px", "small_area_px", "smear_px"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name} must be a whole number >= 0, got {v!r}")
+        for name in ("spurious_radius_m", "occlusion_sectors", "occlusion_sector_deg", "occlusion_start_m",
+                     "occlusion_blob_m"):
+            v = getattr(self, name)
+            kind = int if name == "occlusion_sectors" else (int, float)
+            if (not isinstance(v, (tuple, list)) or len(v) != 2
+                    or not all(isinstance(x, kind) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+                    or not 0 <= v[0] <= v[1]):
+                raise ValueError(f"{name} must be [low, high] with 0 <= low <= high"
+                                 f"{' (whole numbers)' if kind is int else ''}, got {v!r}")
+        if not isinstance(self.ego_footprint, bool):
+            raise ValueError(f"ego_footprint must be true or false, got {self.ego_footprint!r}")
 
     @property
     def is_clean(self) -> bool:
