@@ -97,6 +97,9 @@ def preset(name: str) -> dict:
 def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -> tuple[str, dict]:
     """Preset name or JSON file -> (label, mapping with ``overrides`` deep-merged).
 
+    The JSON file holds localizer options (as ``eval/presets/*.json``) or is a run folder's
+    ``config.json``, whose resolved localizer (and preset name) it takes.
+
     The mapping is checked by building a :class:`~bevclassic.localizer.LocalizerConfig`,
     so an unknown key raises here, before any work starts.
     """
@@ -111,7 +114,14 @@ def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -
             base = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as e:
             raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
+        if not isinstance(base, Mapping):
+            raise ConfigError(f"{path}: a preset file must be a JSON object of localizer options, got "
+                              f"{type(base).__name__}")
         label = path.stem
+        if isinstance(base.get("localizer"), Mapping) and "dataset" in base:
+            # a run folder's config.json: its resolved localizer reproduces that run
+            label = base["preset"] if isinstance(base.get("preset"), str) else label
+            base = base["localizer"]
     else:
         base = preset(name_or_file)
         label = name_or_file

@@ -650,3 +650,26 @@ def test_synth_level_file_fields_are_checked_by_name(tmp_path, capsys, override,
     err = capsys.readouterr().err
     assert fragment in err and "level.json" in err and "Traceback" not in err, err
     assert not out.exists()
+
+
+def test_preset_file_must_be_an_object_and_a_run_config_reproduces_the_run(tmp_path, capsys):
+    """--preset x.json holding a list was an AttributeError traceback; a run folder's
+    config.json (kept "so every number can be reproduced") was refused: unknown key 'preset'."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=2, seed=2)
+    bad = tmp_path / "list.json"
+    bad.write_text("[1, 2]")
+    assert main(["eval", str(root), "--out", str(tmp_path / "r0"), "-q", "--preset", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "list.json" in err and "must be a JSON object" in err and "Traceback" not in err, err
+    first = tmp_path / "r1"
+    assert main(["eval", str(root), "--out", str(first), "-q", "--no-plots", *PLANTED_SET, "--set", "frames=2"]) == 0
+    again = tmp_path / "r2"
+    assert main(["eval", str(root), "--out", str(again), "-q", "--no-plots",
+                 "--preset", str(first / "config.json")]) == 0, capsys.readouterr().err
+    a, b = (json.loads((r / "config.json").read_text()) for r in (first, again))
+    assert a["localizer"] == b["localizer"] and b["localizer"]["frames"] == 2
+    assert (first / "predictions.jsonl").read_text().count("\n") == (again / "predictions.jsonl").read_text().count("\n")
