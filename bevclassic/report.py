@@ -147,7 +147,39 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
             out.append(json.loads(p.read_text(encoding="utf-8")))
         except json.JSONDecodeError as e:
             raise InputError(f"malformed JSON ({e.msg})", file=p, line=e.lineno) from None
+        if not isinstance(out[-1], dict):
+            raise InputError(f"must be a JSON object, got {type(out[-1]).__name__}", file=p)
+    _check_metrics(out[0], folder / "metrics.json")
     return out[0], out[1]
+
+
+#: what :func:`compare_table` reads of every split of metrics.json
+_SPLIT_KEYS = {"n": None, "top1x1": None, "top3x3": None, "median_error_m": None,
+               "recall_m": ("1", "2", "5", "10"), "scaled_recall_m": ("1", "2"),
+               "heading_recall_deg": ("1", "3", "5")}
+
+
+def _check_metrics(m: dict, path: Path) -> None:
+    """A metrics.json edited or written by another tool names what it lacks (not a KeyError)."""
+    from .errors import InputError
+    from .metrics import SPLITS
+
+    def missing(key: str):
+        return InputError("missing, or not what eval writes", file=path, key=key)
+
+    splits = m.get("splits")
+    if not isinstance(splits, dict):
+        raise missing("splits")
+    for split in SPLITS:
+        s = splits.get(split)
+        if not isinstance(s, dict):
+            raise missing(f"splits.{split}")
+        for key, sub in _SPLIT_KEYS.items():
+            if key not in s:
+                raise missing(f"splits.{split}.{key}")
+            for k in sub or ():
+                if not isinstance(s[key], dict) or k not in s[key]:
+                    raise missing(f"splits.{split}.{key}.{k}")
 
 
 def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overall") -> str:

@@ -673,3 +673,25 @@ def test_preset_file_must_be_an_object_and_a_run_config_reproduces_the_run(tmp_p
     a, b = (json.loads((r / "config.json").read_text()) for r in (first, again))
     assert a["localizer"] == b["localizer"] and b["localizer"]["frames"] == 2
     assert (first / "predictions.jsonl").read_text().count("\n") == (again / "predictions.jsonl").read_text().count("\n")
+
+
+@pytest.mark.parametrize("metrics,key", [
+    ([], None),                                                   # was a TypeError traceback
+    ({"splits": {}}, "splits.overall"),                           # was a KeyError traceback
+    ({"splits": {s: {"n": 1} for s in ("overall", "day", "night", "rain")}}, "splits.overall.top1x1"),
+], ids=["a list", "no splits", "split without rates"])
+def test_eval_compare_names_the_metrics_file_and_key_it_cannot_read(tmp_path, capsys, metrics, key):
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=2, seed=2)
+    good, bad = tmp_path / "good", tmp_path / "bad"
+    for run in (good, bad):
+        assert main(["eval", str(root), "--out", str(run), "-q", "--no-plots", *PLANTED_SET]) == 0
+    (bad / "metrics.json").write_text(json.dumps(metrics))
+    capsys.readouterr()
+    assert main(["eval-compare", str(good), str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert str(bad / "metrics.json") in err and "Traceback" not in err, err
+    assert (f"key '{key}'" in err) if key else ("must be a JSON object" in err), err
