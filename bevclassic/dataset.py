@@ -73,13 +73,20 @@ def _matrix(v, n, *, file, line, key) -> np.ndarray:
     return m
 
 
+#: the longest line read_jsonl reads: a wrong file without newlines is not read into memory whole
+MAX_LINE_BYTES = 64 * 2 ** 20
+
+
 def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
     """Yield (line number, parsed object) for each non-blank line; bad JSON names the line."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError("file not found", file=path)
     with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
-        for i, raw in enumerate(f, 1):
+        cap = MAX_LINE_BYTES
+        for i, raw in enumerate(iter(lambda: f.readline(cap + 1), b""), 1):
+            if len(raw) > cap:
+                raise DatasetError(f"line longer than {cap} bytes: not a JSON-lines file?", file=path, line=i)
             if i == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a byte-order mark some editors write
                 raw = raw[3:]
             try:
@@ -894,6 +901,36 @@ class Prediction:
                    (str(file), line) if file is not None else None)
 
 
+def _repair_torn_tail(path: Path) -> None:
+    """Cut a last line without its newline (a kill mid-write), or end it when it is complete.
+    Reads only the tail: the file is not loaded whole."""
+    with open(path, "r+b") as f:
+        size = f.seek(0, os.SEEK_END)
+        if size == 0:
+            return
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return
+        cut, pos = 0, size
+        while pos > 0 and size - pos <= MAX_LINE_BYTES:
+            step = min(1 << 16, pos)
+            pos -= step
+            f.seek(pos)
+            k = f.read(step).rfind(b"\n")
+            if k >= 0:
+                cut = pos + k + 1
+                break
+        if size - cut > MAX_LINE_BYTES:  # no line of ours is this long: not cut, said
+            raise InputError(f"last line longer than {MAX_LINE_BYTES} bytes: not a predictions file?", file=path)
+        f.seek(cut)
+        try:
+            json.loads(f.read())
+            f.seek(size)
+            f.write(b"\n")  # a complete line that only lacks its newline
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            f.truncate(cut)
+
+
 def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dict[str, Prediction]:
     """Read predictions.jsonl into {id: Prediction}; an id on two lines is an error naming both.
 
@@ -904,17 +941,8 @@ def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dic
     path = Path(path)
     if not path.is_file():
         raise InputError("file not found", file=path)
-    raw = path.read_bytes()
-    if repair_torn_tail and raw and not raw.endswith(b"\n"):
-        cut = raw.rfind(b"\n") + 1
-        last = raw[cut:]
-        try:
-            json.loads(last)
-            with open(path, "ab") as f:  # complete line that only lacks its newline
-                f.write(b"\n")
-        except json.JSONDecodeError:
-            with open(path, "r+b") as f:
-                f.truncate(cut)
+    if repair_torn_tail:
+        _repair_torn_tail(path)
     out: dict[str, Prediction] = {}
     lines: dict[str, int] = {}
     for line, obj in read_jsonl(path):

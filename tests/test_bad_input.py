@@ -695,3 +695,34 @@ def test_eval_compare_names_the_metrics_file_and_key_it_cannot_read(tmp_path, ca
     err = capsys.readouterr().err
     assert str(bad / "metrics.json") in err and "Traceback" not in err, err
     assert (f"key '{key}'" in err) if key else ("must be a JSON object" in err), err
+
+
+def test_a_line_without_end_is_refused_at_the_line_limit_not_read_whole(tmp_path, monkeypatch):
+    """A samples.jsonl that is really a binary file (no newline in gigabytes) was read into
+    memory whole before its first line failed; lines are now read up to a cap."""
+    import bevclassic.dataset as D
+
+    monkeypatch.setattr(D, "MAX_LINE_BYTES", 1000)
+    p = tmp_path / "samples.jsonl"
+    p.write_bytes(b'{"id": "a"}\n' + b"x" * 5000)
+    seen = []
+    with pytest.raises(DatasetError, match=r"samples\.jsonl:2: line longer than 1000 bytes"):
+        for line, obj in D.read_jsonl(p):
+            seen.append(line)
+    assert seen == [1]
+
+
+def test_torn_tail_repair_reads_the_tail_only_and_keeps_every_finished_line(tmp_path, monkeypatch):
+    p = tmp_path / "predictions.jsonl"
+    done = '{"id": "a", "ok": false}\n'
+    p.write_text(done + '{"id": "b", "ok": false, "pad": "' + "x" * 200_000)  # torn, longer than a block
+    assert list(read_predictions(p, repair_torn_tail=True)) == ["a"] and p.read_text() == done
+    p.write_text(done + '{"id": "b", "ok": false}')  # complete, only its newline missing
+    assert list(read_predictions(p, repair_torn_tail=True)) == ["a", "b"] and p.read_text().endswith("}\n")
+    import bevclassic.dataset as D
+
+    monkeypatch.setattr(D, "MAX_LINE_BYTES", 1000)
+    p.write_bytes(done.encode() + b"x" * 5000)  # not ours: refused, not cut
+    with pytest.raises(InputError, match="last line longer than 1000 bytes"):
+        read_predictions(p, repair_torn_tail=True)
+    assert p.stat().st_size == len(done) + 5000
