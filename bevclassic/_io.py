@@ -32,6 +32,8 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
                     file=path, line=e.lineno) from None
     except UnicodeDecodeError as e:
         raise error(f"not a UTF-8 text file ({e.reason})", file=path) from None
+    except RecursionError:
+        raise error("JSON nested too deeply", file=path) from None
 
 
 # --- atomic rewrite -----------------------------------------------------------------------

@@ -270,11 +270,13 @@ def to_mapping(obj) -> Any:
     return obj
 
 
-def _parse_value(text: str) -> Any:
+def _parse_value(text: str, key: str) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError:
         return text
+    except RecursionError:
+        raise ConfigError(f"override {key}: value nested too deeply ({len(text)} characters)") from None
 
 
 def parse_overrides(items: list[str] | None) -> dict:
@@ -295,7 +297,7 @@ def parse_overrides(items: list[str] | None) -> dict:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {item!r} conflicts with an earlier one")
-        node[parts[-1]] = _parse_value(text)
+        node[parts[-1]] = _parse_value(text, key.strip())
     return out
 
 

@@ -584,6 +584,8 @@ def _read_json(p: Path) -> dict:
         return json.loads(p.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise ConfigError(f"{p}:{e.lineno}: malformed JSON ({e.msg})") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: JSON nested too deeply") from None
 
 
 def load_model(config) -> P2MModel | None:

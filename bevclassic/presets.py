@@ -114,6 +114,8 @@ def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -
             base = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as e:
             raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
+        except RecursionError:
+            raise ConfigError(f"{path}: JSON nested too deeply") from None
         if not isinstance(base, Mapping):
             raise ConfigError(f"{path}: a preset file must be a JSON object of localizer options, got "
                               f"{type(base).__name__}")

@@ -147,6 +147,8 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
             out.append(json.loads(p.read_text(encoding="utf-8")))
         except json.JSONDecodeError as e:
             raise InputError(f"malformed JSON ({e.msg})", file=p, line=e.lineno) from None
+        except RecursionError:
+            raise InputError("JSON nested too deeply", file=p) from None
         if not isinstance(out[-1], dict):
             raise InputError(f"must be a JSON object, got {type(out[-1]).__name__}", file=p)
     _check_metrics(out[0], folder / "metrics.json")

@@ -222,6 +222,12 @@ PROBES = [
                                         b'{"id": "\xff"}\n'), "validate", 1, [f"{S}:2", "not UTF-8"]),
     ("nested 100000 deep", raw_samples(b"[" * 100000 + b"]" * 100000 + b"\n"), "validate", 1,
      [f"{S}:1", "nested too deeply"]),
+    ("dataset.json nested 100000 deep", lambda r: (r / "dataset.json").write_text("[" * 100000 + "]" * 100000),
+     "validate", 1, ["dataset.json", "nested too deeply"]),          # probe12: was a RecursionError traceback
+    ("sidecar nested 100000 deep", lambda r: (r / "maps" / "town.json").write_text("[" * 100000 + "]" * 100000),
+     "validate", 1, ["town.json", "nested too deeply"]),
+    ("preset file nested 100000 deep", lambda r: (r / "deep.json").write_text("[" * 100000 + "]" * 100000),
+     "eval --preset {root}/deep.json", 2, ["deep.json", "nested too deeply"]),
     ("lidar_format bogus", lidar_sample(lidar_format="las"), "validate", 1, [f"{S}:1", "key 'sensors.lidar_format'"]),
     ("T_ego_lidar NaN", lidar_sample(T_ego_lidar=[[float("nan")] * 4] * 4), "validate", 1,
      [f"{S}:1", "key 'sensors.T_ego_lidar'"]),
@@ -283,7 +289,8 @@ def test_probe(tmp_path, capsys, mutate, command, code, fragments):
     elif command.startswith("validate "):
         argv = ["validate", str(root), *command.split()[1:]]
     else:  # eval: a dataset-wide error must stop the run before localizing anything
-        argv = ["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots", *command.split()[1:]]
+        argv = ["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots",
+                *command.format(root=root).split()[1:]]
     assert main(argv) == code
     err = capsys.readouterr().err
     assert "Traceback" not in err
@@ -726,3 +733,29 @@ def test_torn_tail_repair_reads_the_tail_only_and_keeps_every_finished_line(tmp_
     with pytest.raises(InputError, match="last line longer than 1000 bytes"):
         read_predictions(p, repair_torn_tail=True)
     assert p.stat().st_size == len(done) + 5000
+
+
+def test_deeply_nested_json_is_one_line_everywhere_it_is_read(tmp_path, capsys):
+    """--set values, calibration tables, synth level files and metrics.json nested 100000 deep
+    were RecursionError tracebacks (samples.jsonl lines already said "nested too deeply")."""
+    deep = "[" * 50000 + "]" * 50000
+    (tmp_path / "deep.json").write_text(deep)
+    root = _hand_made(tmp_path / "ds")
+    ev = ["eval", str(root), "--out", str(tmp_path / "run"), "-q", "--no-plots"]
+    for argv, code, fragment in [
+        ([*ev, "--set", f"frames={deep}"], 2, "override frames: value nested too deeply"),
+        ([*ev, "--set", f"calibration={tmp_path / 'deep.json'}"], 2, "deep.json: JSON nested too deeply"),
+    ]:
+        assert main(argv) == code
+        err = capsys.readouterr().err
+        assert fragment in err and "Traceback" not in err, err
+    with pytest.raises(SystemExit):
+        main(["synth", "--out", str(tmp_path / "s"), "--level", str(tmp_path / "deep.json")])
+    assert "deep.json: JSON nested too deeply" in capsys.readouterr().err
+    from bevclassic.report import load_run
+
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "metrics.json").write_text(deep)
+    (tmp_path / "r" / "config.json").write_text("{}")
+    with pytest.raises(InputError, match=r"metrics\.json: JSON nested too deeply"):
+        load_run(tmp_path / "r")

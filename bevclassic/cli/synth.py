@@ -55,6 +55,8 @@ def _level(text: str):
         d = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise argparse.ArgumentTypeError(f"{path}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    except RecursionError:
+        raise argparse.ArgumentTypeError(f"{path}: JSON nested too deeply") from None
     if not isinstance(d, dict):
         raise argparse.ArgumentTypeError(f"{path}: expected a JSON object of CorruptionLevel fields")
     base = d.pop("base", "noisy")
