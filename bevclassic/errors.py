@@ -50,5 +50,9 @@ class DatasetError(InputError):
     """A dataset in format v1 does not follow the format document."""
 
 
+class WorkerDiedError(BevError, RuntimeError):
+    """A worker process of a run died (killed, out of memory, a native crash); finished work is kept."""
+
+
 class MissingExtraError(BevError, ImportError):
     """An optional dependency is not installed; the message names the extra."""

@@ -49,7 +49,7 @@ import numpy as np
 
 from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text
 from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
-from .errors import ConfigError, DatasetError, InputError
+from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
 __all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",
            "check_run_folder", "versions", "one_thread_per_worker", "die_with_parent", "stop_workers",
@@ -534,10 +534,10 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
                         if nxt is not None:
                             pending.add(ex.submit(_localize_chunk, nxt))
             except BrokenProcessPool as e:
-                raise RuntimeError("an eval worker process died (out of memory, a crash in a native "
-                                   "library, or a script calling evaluate(workers > 1) without an "
-                                   "`if __name__ == '__main__':` guard); finished samples are kept in "
-                                   "predictions.jsonl, re-run to resume") from e
+                raise WorkerDiedError("an eval worker process died (out of memory, a crash in a native "
+                                      "library, or a script calling evaluate(workers > 1) without an "
+                                      "`if __name__ == '__main__':` guard); finished samples are kept in "
+                                      "predictions.jsonl, re-run to resume") from e
             except BaseException:
                 for fut in pending:
                     fut.cancel()

@@ -759,3 +759,25 @@ def test_deeply_nested_json_is_one_line_everywhere_it_is_read(tmp_path, capsys):
     (tmp_path / "r" / "config.json").write_text("{}")
     with pytest.raises(InputError, match=r"metrics\.json: JSON nested too deeply"):
         load_run(tmp_path / "r")
+
+
+def _die(ids):  # runs in an eval worker: the process dies as the OOM killer would end it
+    os._exit(9)
+
+
+def test_a_dead_worker_is_one_line_and_the_finished_samples_stay(tmp_path, capsys, monkeypatch):
+    """A worker killed mid-run (SIGKILL / out of memory) ended eval with a RuntimeError traceback."""
+    import bevclassic.evaluation as E
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=4, seed=2)
+    out = tmp_path / "run"
+    argv = ["eval", str(root), "--out", str(out), "-q", "--no-plots", *PLANTED_SET]
+    assert main([*argv, "--limit", "1"]) == 0
+    monkeypatch.setattr(E, "_localize_chunk", _die)
+    assert main([*argv, "--workers", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "bevclassic eval: error: an eval worker process died" in err and "Traceback" not in err, err
+    assert len(read_predictions(out / "predictions.jsonl")) == 1
