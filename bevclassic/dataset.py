@@ -881,6 +881,8 @@ class Prediction:
         for k, v in (("score", score), ("time_s", time_s)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise InputError(f"must be a finite number, got {v!r}", key=k, **where)
+        if time_s < 0:
+            raise InputError(f"must be >= 0 (seconds), got {time_s!r}", key="time_s", **where)
         p_2m = d.get("p_2m")
         if p_2m is not None:
             p_2m = _probability(p_2m, key="p_2m", **where)

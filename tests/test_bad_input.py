@@ -392,6 +392,7 @@ def test_train_config_built_in_code_is_checked_too():
     (['{"id": "a", "ok": "yes"}'], r":1, key 'ok'"),
     (['{"id": "a", "hypotheses": {}}'], r":1, key 'hypotheses': must be a list"),   # probe12: was no hypotheses
     (['{"id": "a", "hypotheses": 0}'], r":1, key 'hypotheses': must be a list"),
+    (['{"id": "a", "time_s": -0.5}'], r":1, key 'time_s': must be >= 0"),   # probe12: was averaged into timing
 ], ids=lambda v: v[0][:40] if isinstance(v, list) else None)
 def test_bad_prediction_lines_name_file_line_and_key(tmp_path, lines, match):
     p = tmp_path / "predictions.jsonl"
