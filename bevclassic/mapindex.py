@@ -87,6 +87,17 @@ def save_index(path: str | Path, index, key: str) -> Path:
     return path
 
 
+def is_index_file(path: str | Path) -> bool:
+    """True when ``path`` starts as :func:`save_index` writes (a zip whose first member is
+    ``__meta__.npy``), even if stale or torn: such a file may be replaced, any other is not ours."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64)
+    except OSError:
+        return False
+    return head[:4] == b"PK\x03\x04" and b"__meta__.npy" in head
+
+
 def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: bool = True):
     """Read an index written by :func:`save_index`.
 

@@ -782,3 +782,24 @@ def test_a_dead_worker_is_one_line_and_the_finished_samples_stay(tmp_path, capsy
     err = capsys.readouterr().err
     assert "bevclassic eval: error: an eval worker process died" in err and "Traceback" not in err, err
     assert len(read_predictions(out / "predictions.jsonl")) == 1
+
+
+def test_index_out_never_overwrites_a_file_that_is_not_an_index(tmp_path, capsys):
+    """`index maps/town.png --out maps/town.png` (or any file of the user's) was 'rebuilt':
+    the map replaced by a 59 MB .npz. Now refused; a stale index of ours is still rebuilt."""
+    root = _hand_made(tmp_path / "ds")
+    png = root / "maps" / "town.png"
+    saved = png.read_bytes()
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    for target in (png, notes):
+        before = target.read_bytes()
+        assert main(["index", str(png), "--out", str(target)]) == 1
+        err = capsys.readouterr().err
+        assert "is not a map index" in err and str(target) in err and "Traceback" not in err, err
+        assert target.read_bytes() == before
+    assert png.read_bytes() == saved
+    out = tmp_path / "town.npz"
+    assert main(["index", str(png), "--out", str(out)]) == 0
+    assert main(["index", str(png), "--out", str(out), "--set", "retriever.options.coarse_resolution=8"]) == 0
+    assert "rebuilding" in capsys.readouterr().err  # stale (another configuration), ours: rebuilt

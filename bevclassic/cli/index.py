@@ -72,6 +72,10 @@ def run(args) -> int:
                 print(f"{name}: up to date  {out}")
                 continue
             except InputError as e:
+                if not MI.is_index_file(out):  # the map itself, someone's file: never overwritten
+                    print(f"bevclassic index: error: {out} exists and is not a map index: not overwritten "
+                          f"(pick another --out)", file=sys.stderr)
+                    return 1
                 print(f"{name}: rebuilding ({e})", file=sys.stderr)
         t0 = time.perf_counter()
         index = MI.build_index(retriever, load(name))
