@@ -636,7 +636,8 @@ class Dataset:
         """Stop before localizing anything on an error that every sample would hit.
 
         Checks: at least one sample; every map's sidecar and PNG header (size, 8-bit
-        single channel); the class bits of the first map (when at most
+        single channel, the raster limit); every sample's grid (window inside the map, cells
+        no finer than a map pixel, whole multiples of ``cell_m``); the class bits of the first map (when at most
         ``PREFLIGHT_MAP_PX``) and of the first query (fewer classes declared than the
         rasters use); every query's size against ``query_resolutions_m`` (PNG headers
         only). Cheap: no query is decoded but the first, and no map is kept in memory.
@@ -653,8 +654,9 @@ class Dataset:
                 if first_map and frame.shape[0] * frame.shape[1] <= PREFLIGHT_MAP_PX:
                     read_bitmask_png(self.root / s.map, len(self.classes))  # decoded, checked, dropped
                 first_map = False
-            # a header whose cells are finer than the map's pixels fails every sample of that window size
-            self._check_cell_size(s, s.window or self._frames[s.map].bounds)
+            # the window inside its map, cut into cells the header allows: scoring needs every sample's
+            # grid, so one bad window would fail the run after localizing everything
+            self.grid(s)
         first = next((s for s in samples if s.query is not None and (self.root / s.query).is_file()), None)
         if first is not None:
             self.load_query(first)

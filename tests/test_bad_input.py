@@ -210,6 +210,9 @@ PROBES = [
      [f"{S}:1", "key 'history[0].rel_pose.yaw'"]),
     ("window NaN", sample(0, window=[1000, 2000, float("nan"), 2200]), "validate", 1, [f"{S}:1", "key 'window[2]'"]),
     ("window outside map", sample(0, window=[0, 0, 500, 500]), "validate", 1, [f"{S}:1", "key 'window'", "not inside"]),
+    # probe12: eval localized every sample, then failed scoring: no metrics, and the same on every resume
+    ("window outside map, eval", sample(1, window=[0, 0, 500, 500]), "eval", 1,
+     [f"{S}:2", "key 'window'", "not inside"]),
     ("window upside down", sample(0, window=[1200, 2000, 1000, 2200]), "validate", 1,
      [f"{S}:1", "key 'window'", "x_max > x_min"]),
     ("context night 'yes'", sample(0, context={"night": "yes"}), "validate", 1, [f"{S}:1", "key 'context.night'"]),
