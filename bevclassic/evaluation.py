@@ -459,6 +459,11 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
                            plots=plots, wall_s=wall, workers=workers, new=len(todo))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
+    want = cfg.get("frames", 1)
+    fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < want}
+    if fewer:
+        tell(f"frames={want}, but {sum(fewer.values())} of {sum(metrics['frames_used'].values())} sample(s) were "
+             f"localized with fewer (at most {max(fewer)}): their history is shorter")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
                    segmenters=segmenters, notes=tuple(notes))
 
@@ -571,6 +576,12 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
     metrics, per_sample = M.score(ds, preds, ids=ids)
     metrics["preset"] = label
     metrics["frames"] = config.get("frames", 1)
+    used: dict[int, int] = {}  # frames each sample was localized with (its history may be shorter)
+    for i in ids:
+        n = preds[i].extra.get("frames") if i in preds else None
+        if isinstance(n, int) and not isinstance(n, bool):
+            used[n] = used.get(n, 0) + 1
+    metrics["frames_used"] = {str(k): used[k] for k in sorted(used)}
     metrics["timing"] = _timing(preds, ids)
     if wall_s is not None and new:
         metrics["timing"]["last_call"] = {"samples": new, "wall_s": wall_s, "workers": workers,

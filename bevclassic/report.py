@@ -43,7 +43,8 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
              f"- samples scored: {metrics['n_samples']} (predicted {metrics['n_predicted']}, "
              f"localized ok {o['n_ok']})",
              f"- stages: segmenter `{config['segmenter']['name']}`, retriever `{config['retriever']['name']}`, "
-             f"aligner `{config['aligner']['name']}`; frames {config['frames']}, top_k {config['top_k']}",
+             f"aligner `{config['aligner']['name']}`; frames {config['frames']}{_frames_used(metrics, config)}, "
+             f"top_k {config['top_k']}",
              "- resolved config: `config.json`; every sample: `predictions.jsonl`; numbers: `metrics.json`",
              "- paper = BEVMapMatch on nuScenes val (learned BEV + learned retrieval); "
              "ours is this run's dataset, so the comparison is indicative only.", ""]
@@ -133,6 +134,15 @@ def write_report(path: str | Path, metrics: Mapping, *, config: Mapping, label: 
     return path
 
 
+def _frames_used(metrics: dict, config: dict) -> str:
+    """`` (used: 1 frame x 3 samples)`` when samples were localized with fewer frames than set."""
+    used = metrics.get("frames_used") or {}
+    if not any(int(k) < config.get("frames", 1) for k in used):
+        return ""
+    return " (used: " + ", ".join(f"{k} frame{'s' if k != '1' else ''} x {n} sample{'s' if n != 1 else ''}"
+                                  for k, n in used.items()) + ")"
+
+
 def load_run(folder: str | Path) -> tuple[dict, dict]:
     """(metrics, config record) of a run folder; errors name the missing file."""
     from .errors import InputError
@@ -201,8 +211,12 @@ def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overa
         loc = rec.get("localizer", {})
         r, sr, h = s["recall_m"], s["scaled_recall_m"], s["heading_recall_deg"]
         cpu = (m.get("timing") or {}).get("mean_cpu_ms")
+        frames = loc.get("frames", "-")
+        most = max((int(k) for k in (m.get("frames_used") or {})), default=None)
+        if isinstance(frames, int) and most is not None and most < frames:
+            frames = f"{frames} (used <= {most})"
         lines.append(
-            f"| {name} | {rec.get('preset', '-')} | {loc.get('frames', '-')} | {s['n']} | {pct(s['top1x1'])} | "
+            f"| {name} | {rec.get('preset', '-')} | {frames} | {s['n']} | {pct(s['top1x1'])} | "
             f"{pct(s['top3x3'])} | {pct(r['1'])} | {pct(r['2'])} | {pct(r['5'])} | {pct(r['10'])} | "
             f"{pct(sr['1'])} | {pct(sr['2'])} | {pct(h['1'])} | {pct(h['3'])} | {pct(h['5'])} | "
             f"{_num(s['median_error_m'], ' m')} | {'-' if cpu is None else f'{cpu:.0f}'} |")

@@ -806,3 +806,21 @@ def test_index_out_never_overwrites_a_file_that_is_not_an_index(tmp_path, capsys
     assert main(["index", str(png), "--out", str(out)]) == 0
     assert main(["index", str(png), "--out", str(out), "--set", "retriever.options.coarse_resolution=8"]) == 0
     assert "rebuilding" in capsys.readouterr().err  # stale (another configuration), ours: rebuilt
+
+
+def test_frames_beyond_the_samples_history_are_said_not_reported_as_used(tmp_path, capsys):
+    """--set frames=4 on samples without history localized each with 1 frame while the report
+    and eval-compare said 'frames 4' (a 4-frame run that is not one, no word)."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=3, seed=2)
+    out = tmp_path / "run"
+    assert main(["eval", str(root), "--out", str(out), "-q", "--no-plots", *PLANTED_SET, "--set", "frames=4"]) == 0
+    printed = capsys.readouterr()
+    assert "frames=4, but 3 of 3 sample(s) were localized with fewer (at most 1)" in printed.err, printed.err
+    assert json.loads((out / "metrics.json").read_text())["frames_used"] == {"1": 3}
+    assert "frames 4 (used: 1 frame x 3 samples)" in (out / "report.md").read_text()
+    assert main(["eval-compare", str(out)]) == 0
+    assert "| 4 (used <= 1) |" in capsys.readouterr().out

@@ -68,7 +68,8 @@ def test_eval_writes_run_folder_and_prints_table(dataset, tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval-compare", str(out), str(out2), "--names", "one,two", "--out", str(table)]) == 0
     text = capsys.readouterr().out
-    assert "| one | fast | 1 | 8 |" in text and "| two | fast | 2 | 3 |" in text
+    # the planted samples carry no history: frames=2 is the setting, each used 1 frame
+    assert "| one | fast | 1 | 8 |" in text and "| two | fast | 2 (used <= 1) | 3 |" in text
     assert table.read_text().count("\n| ") == 3  # separator + two rows
 
 
