@@ -553,11 +553,13 @@ class Dataset:
                                file=self.root / "samples.jsonl", line=sample.line, key="query")
         return self._load_query_png(sample.query, sample.query_valid, sample.query_resolution_m, sample, "query")
 
-    def load_history(self, sample: Sample) -> list[tuple[BEVRaster, Pose2D]]:
-        """Earlier frames, oldest first, each with its pose relative to the current ego frame."""
+    def load_history(self, sample: Sample, *, last: int | None = None) -> list[tuple[BEVRaster, Pose2D]]:
+        """Earlier frames, oldest first, each with its pose relative to the current ego frame
+        (only the ``last`` most recent ones when given: the others are not decoded)."""
+        first = 0 if last is None else max(len(sample.history) - last, 0)
         return [(self._load_query_png(h.query, h.query_valid, sample.query_resolution_m, sample,
                                       f"history[{j}].query"), h.rel_pose)
-                for j, h in enumerate(sample.history)]
+                for j, h in enumerate(sample.history) if j >= first]
 
     def digest(self, sample: Sample) -> str:
         """A fingerprint of what a prediction of ``sample`` is made from: its samples.jsonl

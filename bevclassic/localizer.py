@@ -440,7 +440,7 @@ def load_inputs(dataset, sample, *, frames: int = 1) -> tuple[SensorInput, list[
                          root=dataset.root, query=query)
     history: list[tuple[BEVRaster, Pose2D]] = []
     if frames > 1 and sample.history:
-        history = dataset.load_history(sample)[-(frames - 1):]
+        history = dataset.load_history(sample, last=frames - 1)
     return inputs, history
 
 

@@ -824,3 +824,23 @@ def test_frames_beyond_the_samples_history_are_said_not_reported_as_used(tmp_pat
     assert "frames 4 (used: 1 frame x 3 samples)" in (out / "report.md").read_text()
     assert main(["eval-compare", str(out)]) == 0
     assert "| 4 (used <= 1) |" in capsys.readouterr().out
+
+
+def test_only_the_history_frames_used_are_decoded(tmp_path, monkeypatch):
+    """frames=4 on a sample carrying 200 history frames decoded all 200 (~1 MB each as float
+    layers) and kept the last 3."""
+    import bevclassic.dataset as D
+    from bevclassic.localizer import load_inputs
+
+    root = _hand_made(tmp_path / "ds")
+    lines = _lines(root)
+    lines[0]["history"] = [{"query": "queries/s0_prev.png", "rel_pose": {"x": -i, "y": 0, "yaw": 0}}
+                           for i in range(200, 0, -1)]
+    _write_lines(root, lines)
+    ds = D.Dataset(root)
+    decoded = []
+    real = D.read_bitmask_png
+    monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
+    _, history = load_inputs(ds, ds["s0"], frames=4)
+    assert [rel.x for _, rel in history] == [-3.0, -2.0, -1.0]  # the last three, oldest first
+    assert len(decoded) == 1 + 3, len(decoded)
