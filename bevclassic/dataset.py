@@ -97,7 +97,7 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
             if not text.strip():
                 continue
             try:
-                yield i, json.loads(text)
+                yield i, json.loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
             except json.JSONDecodeError as e:
                 raise DatasetError(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
             except RecursionError:

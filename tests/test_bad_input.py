@@ -221,6 +221,8 @@ PROBES = [
     ("line is a string", raw_samples(b'"s0"\n'), "validate", 1, [f"{S}:1", "must be a JSON object"]),
     ("malformed JSON line 2", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png"}\n{"id": \n'),
      "validate", 1, [f"{S}:2", "malformed JSON"]),
+    ("torn line: the column where it ends", raw_samples(b'{"id": "a", "map": "maps/town.png"\n'), "validate", 1,
+     [f"{S}:1", "malformed JSON (Expecting ',' delimiter at column 35)"]),   # probe12: said column 1
     ("not UTF-8 on line 2", raw_samples(b'{"id": "a", "map": "maps/town.png", "query": "queries/s0.png"}\n'
                                         b'{"id": "\xff"}\n'), "validate", 1, [f"{S}:2", "not UTF-8"]),
     ("nested 100000 deep", raw_samples(b"[" * 100000 + b"]" * 100000 + b"\n"), "validate", 1,
