@@ -753,8 +753,7 @@ class DatasetWriter:
                  overwrite: bool = False, allow_outside_paths: bool = False):
         self.root = Path(root)
         self.header = DatasetHeader(tuple(classes), int(grid_cells))
-        if (self.root / "samples.jsonl").exists() and not overwrite:
-            raise FileExistsError(f"{self.root} already holds a dataset; pass overwrite=True to replace it")
+        self.check_target(self.root, overwrite=overwrite)
         self.root.mkdir(parents=True, exist_ok=True)
         head = self.header.to_dict()
         if allow_outside_paths:  # e.g. sensor files symlinked into the source data, not copied
@@ -762,6 +761,21 @@ class DatasetWriter:
         (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
         self._f = open(self.root / "samples.jsonl", "w", encoding="utf-8")
         self._ids: set[str] = set()
+
+    @staticmethod
+    def check_target(root: str | Path, *, overwrite: bool = False) -> None:
+        """Refuse a folder holding a dataset (unless ``overwrite``) and a non-empty folder holding
+        none: maps/, queries/ and the builders' pictures would land among (and over) its files."""
+        root = Path(root)
+        if overwrite or not root.is_dir():
+            return
+        if (root / "samples.jsonl").exists():
+            raise FileExistsError(f"{root} already holds a dataset; pass overwrite=True to replace it")
+        entries = sorted(p.name for p in root.iterdir())
+        if entries:
+            shown = ", ".join(entries[:5]) + (" ..." if len(entries) > 5 else "")
+            raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {shown}); use a new or "
+                                  f"empty folder")
 
     def add_map(self, name: str, raster: MapRaster) -> str:
         """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""

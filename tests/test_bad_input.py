@@ -846,3 +846,24 @@ def test_only_the_history_frames_used_are_decoded(tmp_path, monkeypatch):
     _, history = load_inputs(ds, ds["s0"], frames=4)
     assert [rel.x for _, rel in history] == [-3.0, -2.0, -1.0]  # the last three, oldest first
     assert len(decoded) == 1 + 3, len(decoded)
+
+
+def test_synth_refuses_a_non_empty_folder_that_holds_no_dataset(tmp_path, capsys):
+    """synth --out PROJECT wrote dataset.json, samples.jsonl, maps/, queries/, town.png among
+    the user's files (their town.png overwritten); only a folder holding a dataset was refused."""
+    mine = tmp_path / "project"
+    (mine / "maps").mkdir(parents=True)
+    (mine / "town.png").write_text("my picture")
+    (mine / "maps" / "town.png").write_text("my map")
+    assert main(["synth", "--out", str(mine), "--samples", "1", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "is not empty and holds no dataset" in err and "town.png" in err, err
+    assert (mine / "town.png").read_text() == "my picture" and (mine / "maps" / "town.png").read_text() == "my map"
+    assert sorted(p.name for p in mine.iterdir()) == ["maps", "town.png"]
+    from bevclassic.dataset import DatasetWriter
+
+    with pytest.raises(FileExistsError, match="is not empty and holds no dataset"):
+        DatasetWriter(mine)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["synth", "--out", str(empty), "--samples", "1", "-q"]) == 0

@@ -108,8 +108,12 @@ def run(args) -> int:
     from ..viz import colorize, save_rgb
 
     out = check_out_dir(args.out)
-    if (out / "samples.jsonl").exists() and not args.overwrite:
-        print(f"bevclassic synth: error: {out} already holds a dataset (pass --overwrite)", file=sys.stderr)
+    from ..dataset import DatasetWriter
+
+    try:  # before the town is built
+        DatasetWriter.check_target(out, overwrite=args.overwrite)
+    except FileExistsError as e:
+        print(f"bevclassic synth: error: {str(e).replace('pass overwrite=True', 'pass --overwrite')}", file=sys.stderr)
         return 2
     if args.window > args.town_size:
         print(f"bevclassic synth: error: --window {args.window:g} m is larger than --town-size "
