@@ -639,9 +639,9 @@ class Dataset:
 
         Checks: at least one sample; every map's sidecar and PNG header (size, 8-bit
         single channel, the raster limit); every sample's grid (window inside the map, cells
-        no finer than a map pixel, whole multiples of ``cell_m``); the class bits of the first map (when at most
-        ``PREFLIGHT_MAP_PX``) and of the first query (fewer classes declared than the
-        rasters use); every query's size against ``query_resolutions_m`` (PNG headers
+        no finer than a map pixel, whole multiples of ``cell_m``); the class bits of the
+        first map (when at most ``PREFLIGHT_MAP_PX``) and of the first query (fewer classes
+        declared than the rasters use); every query's size against ``query_resolutions_m`` (PNG headers
         only). Cheap: no query is decoded but the first, and no map is kept in memory.
         ``samples`` (default: all) are the ones about to be localized.
         """
