@@ -867,3 +867,14 @@ def test_synth_refuses_a_non_empty_folder_that_holds_no_dataset(tmp_path, capsys
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["synth", "--out", str(empty), "--samples", "1", "-q"]) == 0
+
+
+def test_an_unknown_class_in_class_weights_is_refused_naming_it(tmp_path, capsys):
+    """--set aligner.options.class_weights={"walkwy": 5} ran with the weight ignored (the
+    retriever's channels already refused an unknown class)."""
+    root = _hand_made(tmp_path / "ds")
+    assert main(["eval", str(root), "--out", str(tmp_path / "run"), "-q", "--no-plots",
+                 "--set", 'aligner.options.class_weights={"walkwy": 5}']) == 2
+    err = capsys.readouterr().err
+    assert "class_weights" in err and "unknown class 'walkwy'" in err and "did you mean 'walkway'" in err, err
+    assert not (tmp_path / "run").exists()

@@ -58,7 +58,7 @@ import numpy as np
 
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
 from ..grid import SearchGrid
-from ..raster import MARKING_CLASSES, BEVRaster, MapRaster
+from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
 from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc_centre_var
@@ -560,6 +560,12 @@ class CorrelationAligner:
             if self.hypotheses < 1 or self.final_hypotheses < 1 or self.batch < 1:
                 raise ValueError("hypotheses, final_hypotheses and batch must be >= 1")
             for k, v in self.class_weights.items():
+                if k not in CLASSES:  # a misspelt class would keep weight 1 without a word
+                    import difflib
+
+                    close = difflib.get_close_matches(str(k), CLASSES, n=1)
+                    hint = f"; did you mean '{close[0]}'?" if close else ""
+                    raise ValueError(f"class_weights: unknown class {k!r}{hint} (classes: {', '.join(CLASSES)})")
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
                     raise ValueError(f"class_weights[{k!r}] must be a number >= 0, got {v!r}")
 
