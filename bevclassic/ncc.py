@@ -295,12 +295,13 @@ def _masked_ncc_box(patches, which, vals, wts, tix, *, span, known, min_var):
 def masked_ncc_shifted(patches: np.ndarray, which: np.ndarray, vals: np.ndarray, wts: np.ndarray, *,
                        span: int, groups: np.ndarray | None = None, known: np.ndarray | None = None,
                        template: np.ndarray | None = None, min_var: float = 1e-4) -> np.ndarray:
-    """:func:`masked_ncc_local` by one product per template over every hypothesis that uses it.
+    """:func:`masked_ncc_local` by products of templates placed at every offset of a patch.
 
     The same sums as :func:`masked_ncc_local` (same arguments, same result up to the float
     summation order), laid out the other way round: instead of copying each map patch once
     per offset, each template is placed at every offset of a patch (zero elsewhere, built
-    once per template), and the patches of all its hypotheses are the rows of one product.
+    once per template), and the patches that use the same run of consecutive templates (a
+    rescored pair's headings) are the rows of one product whose columns are those templates.
     Cheaper when many hypotheses share few templates (the place search's rescore: a few
     hundred pairs at a few dozen headings); :func:`masked_ncc_local` stays the kernel of
     the refine and the window mode, whose scores it defines bit for bit.
@@ -320,61 +321,83 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
     ph, pw = sh + span - 1, sw + span - 1
     length = ph * pw
     qq = _squared_values(vals, wts)  # the weight broadcast over the channels
-    order = np.argsort(tix, kind="stable")  # hypotheses template by template
-    counts = np.bincount(tix, minlength=t_n)
-    starts = np.cumsum(counts) - counts
     pats, of_patch = np.unique(which, return_inverse=True)
-    of_patch = of_patch.ravel()[order]
+    # the distinct (patch, template) pairs, patch by patch, templates ascending; ``inv``: each
+    # hypothesis's pair
+    keys, inv = np.unique(of_patch.ravel() * t_n + np.asarray(tix).ravel(), return_inverse=True)
+    pp, uu = np.divmod(keys, t_n)
+    # runs: a patch's consecutive templates (the rescore's pair at its heading and the step either
+    # side, templates ascending by heading). Runs of one first template and length are the rows
+    # of one product whose columns are those templates side by side: a few times wider than one
+    # template's nine offsets, which the products' shapes (a handful of rows) run far faster at
+    first = np.flatnonzero(np.r_[True, (pp[1:] != pp[:-1]) | (uu[1:] != uu[:-1] + 1)])
+    size = np.diff(np.r_[first, len(keys)])
+    start, patch = uu[first], pp[first]
+    order = np.lexsort((size, start))  # by first template, then length
+    group = start[order] * (int(size.max(initial=1)) + 1) + size[order]
+    bounds = np.flatnonzero(np.r_[True, group[1:] != group[:-1], True])
     # each patch and its square side by side: the map's sums and its squares' under a weight
     # are then one product
     sub = np.empty((len(pats), 2, k_n, length), np.float32)
     sub[:, 0] = patches[pats].reshape(len(pats), k_n, length)
     np.multiply(sub[:, 0], sub[:, 0], out=sub[:, 1])
+    q_n = len(keys)
     if known is not None:
         kn = np.ascontiguousarray(known[pats], np.float32).reshape(len(pats), length)
-        nn, sq, qsq = (np.empty((r_n, k_n, o), np.float32) for _ in range(3))
-    a = np.empty((r_n, k_n, o), np.float32)
-    bb = np.empty((r_n, 2, k_n, o), np.float32)
-    # per template, as the rows of one matrix per channel: its values at each of the o offsets
-    # of a patch, then its weight (then, with ``known``, its squared values; zero where the
-    # template does not reach). Written through a strided view whose element (c, da, db, i, j)
-    # is slot (c, da, db)'s pixel (da + i, db + j): a template takes all its offsets in one
-    # assignment, and the pixels it does not reach stay 0 for every template
+        nn, sq, qsq = (np.empty((q_n, k_n, o), np.float32) for _ in range(3))
+    a = np.empty((q_n, k_n, o), np.float32)
+    bb = np.empty((q_n, 2, k_n, o), np.float32)
+    # a bank of consecutive templates, each as the rows of one matrix per kind (its values per
+    # channel, its weight, with ``known`` its squared values per channel) at each of the o offsets
+    # of a patch, zero where the template does not reach. Written through a strided view whose
+    # element (kind, template, da, db, i, j) is that slot's pixel (da + i, db + j): a block of
+    # templates takes all its offsets in one assignment per kind, and the pixels a template does
+    # not reach stay 0 for every template. The bank holds ~1 MB (it stays in cache: a larger one
+    # is slower); a run past its end starts a new one at the run's first template
     nq = k_n if known is not None else 0
-    slots = np.zeros((k_n + 1 + nq, o, ph, pw), np.float32)
+    kinds = k_n + 1 + nq
+    cap = int(min(t_n, max(size.max(initial=1), _BATCH_FLOATS // 4 // (kinds * o * length))))
+    slots = np.zeros((kinds, cap, o, ph, pw), np.float32)
     st = slots.strides
-    view = as_strided(slots, shape=(len(slots), span, span, sh, sw),
-                      strides=(st[0], span * st[1] + st[2], st[1] + st[3], st[2], st[3]), writeable=True)
-    flat = slots.reshape(len(slots), o, length)
-    # a template's hypotheses a bounded number at a time: the gathered patches stay a few MB
-    # however many pairs share one heading
+    view = as_strided(slots, shape=(kinds, cap, span, span, sh, sw),
+                      strides=(st[0], st[1], span * st[2] + st[3], st[2] + st[4], st[3], st[4]), writeable=True)
+    flat = slots.reshape(kinds, cap, o, length)
+    b0 = b1 = 0
+    # a group's runs a bounded number at a time: the gathered patches stay a few MB
     step = max(1, 4 * _BATCH_FLOATS // (2 * k_n * length))
-    for u in np.flatnonzero(counts):
-        view[:k_n] = vals[u][:, None, None]
-        view[k_n] = wts[u, 0]
-        if nq:
-            view[k_n + 1:] = qq[u][:, None, None]
-        for lo in range(starts[u], starts[u] + counts[u], step):
-            hi = min(lo + step, starts[u] + counts[u])
-            n = hi - lo
-            ps = of_patch[lo:hi]
-            x = sub[ps]  # (n, 2, K, L), in cache for the products that follow
-            # per channel, its values' sums: (K, n, L) x (K, L, o)
-            a[lo:hi] = _small_matmul(x[:, 0].transpose(1, 0, 2), flat[:k_n].transpose(0, 2, 1)).transpose(1, 0, 2)
-            # the map's and its squares' sums under the weight, every channel in one product
-            bb[lo:hi] = _small_matmul(x.reshape(n * 2 * k_n, length), flat[k_n].T).reshape(n, 2, k_n, o)
+    for g0, g1 in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        u0, n_t = int(start[order[g0]]), int(size[order[g0]])
+        if u0 + n_t > b1:
+            b0, b1 = u0, min(t_n, u0 + cap)
+            m = b1 - b0
+            view[:k_n, :m] = vals[b0:b1].transpose(1, 0, 2, 3)[:, :, None, None]
+            view[k_n, :m] = wts[b0:b1, 0][:, None, None]
             if nq:
-                kk = _small_matmul(kn[ps], flat.reshape(-1, length).T).reshape(n, -1, o)
-                sq[lo:hi], nn[lo:hi], qsq[lo:hi] = kk[:, :k_n], kk[:, k_n:k_n + 1], kk[:, k_n + 1:]
-    back = np.empty(r_n, np.intp)
-    back[order] = np.arange(r_n)
+                view[k_n + 1:, :m] = qq[b0:b1].transpose(1, 0, 2, 3)[:, :, None, None]
+        cols = flat[:, u0 - b0:u0 - b0 + n_t].reshape(kinds, n_t * o, length)  # a view
+        for lo in range(g0, g1, step):
+            runs = order[lo:min(lo + step, g1)]
+            n = len(runs)
+            at = first[runs][:, None] + np.arange(n_t)  # (n, n_t) the runs' pairs
+            x = sub[patch[runs]]  # (n, 2, K, L), in cache for the products that follow
+            # per channel, its values' sums: (K, n, L) x (K, L, n_t o)
+            av = _small_matmul(x[:, 0].transpose(1, 0, 2), cols[:k_n].transpose(0, 2, 1))
+            a[at] = av.reshape(k_n, n, n_t, o).transpose(1, 2, 0, 3)
+            # the map's and its squares' sums under the weight, every channel in one product
+            bv = _small_matmul(x.reshape(n * 2 * k_n, length), cols[k_n].T)
+            bb[at] = bv.reshape(n, 2, k_n, n_t, o).transpose(0, 3, 1, 2, 4)
+            if nq:
+                kk = _small_matmul(kn[patch[runs]], cols.transpose(0, 2, 1))  # (kinds, n, n_t o)
+                kk = kk.reshape(kinds, n, n_t, o).transpose(1, 2, 0, 3)
+                sq[at], nn[at], qsq[at] = kk[:, :, :k_n], kk[:, :, k_n:k_n + 1], kk[:, :, k_n + 1:]
+    inv = inv.ravel()
     shape = (r_n, k_n, span, span)
-    a, b, b2 = a[back].reshape(shape), bb[back, 0].reshape(shape), bb[back, 1].reshape(shape)
+    a, b, b2 = a[inv].reshape(shape), bb[inv, 0].reshape(shape), bb[inv, 1].reshape(shape)
     if known is None:
         nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
         return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var)
-    nn = np.maximum(nn[back].reshape(shape), 1e-3)
-    sq, qsq = sq[back].reshape(shape), qsq[back].reshape(shape)
+    nn = np.maximum(nn[inv].reshape(shape), 1e-3)
+    sq, qsq = sq[inv].reshape(shape), qsq[inv].reshape(shape)
     return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var, support=wts.sum((2, 3))[tix][..., None, None])
 
 
