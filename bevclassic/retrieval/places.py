@@ -524,8 +524,7 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
         view = as_strided(part, shape=(len(bank), span, span, ph - span + 1, pw - span + 1),
                           strides=(st[0], span * st[1] + pw * st[2], st[1] + st[2], pw * st[2], st[2]),
                           writeable=True)
-        for j in need:
-            view[j] = t[j % r_n, c, box[0], box[1]][None, None]
+        view[need] = t[need % r_n, c, box[0], box[1]][:, None, None]  # every heading in one write
     # the runs grouped by first heading in one sort (places ascending within a group)
     by_run = out.reshape(len(corners), -1, run, o)
     order = np.argsort(start.ravel(), kind="stable")
