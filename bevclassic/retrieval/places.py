@@ -205,7 +205,16 @@ class PlaceIndex:
         zz, qq = float(z @ z), float(qv @ qv)
         lb = shrunk - 2.0 * (proj @ z) + zz
         m = len(lb)
-        first = np.sort(np.argpartition(lb, 2 * k - 1)[:2 * k]) if 2 * k < m else np.arange(m)
+        first = np.arange(m)
+        if 2 * k < m:
+            # ~2k places of least bound without a selection over every place: those at most the
+            # bound that ~2k / 16 of every 16th place stay under (any k or more places give a valid
+            # t, ones of small bound a tight one)
+            sample = lb[::16]
+            j = min(len(sample) - 1, 2 * k // 16)
+            first = np.flatnonzero(lb <= np.partition(sample, j)[j])
+            if len(first) < k:
+                first = np.sort(np.argpartition(lb, 2 * k - 1)[:2 * k])
         t = float(np.partition(self.distances(q.mag, rings, first), k - 1)[k - 1])
         cand = np.flatnonzero(lb <= t + 1e-4 * (zz + qq + abs(t)))
         if len(cand) < k:  # only if the rounding room were too small: measure every place
