@@ -205,7 +205,16 @@ class PlaceIndex:
         zz, qq = float(z @ z), float(qv @ qv)
         lb = shrunk - 2.0 * (proj @ z) + zz
         m = len(lb)
-        first = np.sort(np.argpartition(lb, 2 * k - 1)[:2 * k]) if 2 * k < m else np.arange(m)
+        first = np.arange(m)
+        if 2 * k < m:
+            # ~2k places of least bound without a selection over every place: those at most the
+            # bound that ~2k / 16 of every 16th place stay under (any k or more places give a valid
+            # t, ones of small bound a tight one)
+            sample = lb[::16]
+            j = min(len(sample) - 1, 2 * k // 16)
+            first = np.flatnonzero(lb <= np.partition(sample, j)[j])
+            if len(first) < k:
+                first = np.sort(np.argpartition(lb, 2 * k - 1)[:2 * k])
         t = float(np.partition(self.distances(q.mag, rings, first), k - 1)[k - 1])
         cand = np.flatnonzero(lb <= t + 1e-4 * (zz + qq + abs(t)))
         if len(cand) < k:  # only if the rounding room were too small: measure every place
@@ -511,12 +520,18 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
     ends = np.cumsum([h * w_ for h, w_ in sizes])
     length = int(ends[-1])
     rows = np.empty((len(corners), length), np.float32)  # each place's cropped channels, side by side
+    # the places' windows cut in canvas order (windows of nearby rows share memory pages: ~20 %
+    # less time from a cold canvas); ``at``: each place's row of ``rows``
+    by_pos = np.lexsort((c0, r0))
+    at = np.empty_like(by_pos)
+    at[by_pos] = np.arange(len(by_pos))
     need = np.unique((start[..., None] + np.arange(run)).ravel())
     bank = np.zeros((r_n + run - 1, o, length), np.float32)
     for c, (box, (ph, pw), end) in enumerate(zip(boxes, sizes, ends)):
         br, bc = box[0].start, box[1].start
         win = sliding_window_view(coarse[live[c]], (ph, pw))
-        rows[:, end - ph * pw:end] = np.asarray(win[r0 + br, c0 + bc], np.float32).reshape(len(corners), -1)
+        cut = win[r0[by_pos] + br, c0[by_pos] + bc]
+        rows[:, end - ph * pw:end] = np.asarray(cut, np.float32).reshape(len(corners), -1)
         part = bank[:, :, end - ph * pw:end]
         st = part.strides
         # element (h, a, b, i, j) is pixel (a + i, b + j) of offset a span + b's block: every
@@ -524,8 +539,7 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
         view = as_strided(part, shape=(len(bank), span, span, ph - span + 1, pw - span + 1),
                           strides=(st[0], span * st[1] + pw * st[2], st[1] + st[2], pw * st[2], st[2]),
                           writeable=True)
-        for j in need:
-            view[j] = t[j % r_n, c, box[0], box[1]][None, None]
+        view[need] = t[need % r_n, c, box[0], box[1]][:, None, None]  # every heading in one write
     # the runs grouped by first heading in one sort (places ascending within a group)
     by_run = out.reshape(len(corners), -1, run, o)
     order = np.argsort(start.ravel(), kind="stable")
@@ -534,6 +548,6 @@ def local_matched_filter(templates: np.ndarray, coarse: np.ndarray, corners, spa
         p, g = np.divmod(order[lo:lo + n], start.shape[1])
         new = np.r_[True, p[1:] != p[:-1]]  # both modes of a place may be one
         once, again = p[new], np.cumsum(new) - 1
-        scores = (rows[once] @ bank[h0:h0 + run].reshape(run * o, -1).T).reshape(len(once), run, o)
+        scores = (rows[at[once]] @ bank[h0:h0 + run].reshape(run * o, -1).T).reshape(len(once), run, o)
         by_run[p, g] = scores[again] if len(once) < n else scores
     return out.reshape(len(corners), heads.shape[1], span, span)
