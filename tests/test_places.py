@@ -435,7 +435,9 @@ def test_bad_place_descriptor_options_raise():
     with pytest.raises(ValueError, match="needs place_rings = 4 rings"):
         PyramidRetriever.Config(place_rings=4)
     PyramidRetriever.Config(place_rings=4, place_noise={})
-    for bad in ({"walkway": [[0.1, 0.2]] * 5}, {"walkway": [[0.1, -0.2, 0.3]] * 5}, {"walkway": "x"}):
+    for bad in ({"walkway": [[0.1, 0.2]] * 5}, {"walkway": [[0.1, -0.2, 0.3]] * 5}, {"walkway": "x"},
+                # not lists at all: a clear error naming the channel, not "'int' object is not iterable"
+                {"walkway": 1}, {"walkway": [1, 2, 3, 4, 5]}):
         with pytest.raises(ValueError, match=r"place_noise\['walkway'\]"):
             PyramidRetriever.Config(place_noise=bad)
     # built directly, a config still keeps its options' ranges (-5 pairs took every place but five)

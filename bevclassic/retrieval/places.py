@@ -308,6 +308,12 @@ def resolve_noise(noise, channels) -> dict[str, list]:
         raise ValueError(f"place_noise must be a mapping of channel -> rings, got {noise!r}")
     if not noise:
         return {}
+    for k, v in noise.items():
+        # the shape is checked by check_noise; here only what _noise_lists can read
+        if v is not None and not (isinstance(v, (list, tuple))
+                                  and all(r is None or isinstance(r, (list, tuple)) for r in v)):
+            raise ValueError(f"place_noise[{k!r}] must be None or a list of rings (each None or a list of "
+                             f"numbers), got {v!r}")
     given = {channel_key(k): v for k, v in _noise_lists(noise).items()}
     if len(given) < len(noise):
         raise ValueError(f"place_noise names one channel twice: {sorted(noise)}")
