@@ -4,8 +4,8 @@ Each town (``write_dataset`` noisy, its seed and side) is searched as a whole by
 (retriever options on top of ``fast``), the variants taking turns query by query in one
 process so that the machine's load hits them alike; ``window`` variants search the sample's
 500 m window instead (the time the whole-map search is compared with). Prints, per town and
-pooled: R@1m count, median CPU ms (retrieve + align + integrity, ``time.process_time``), that
-median over the window variant's, and the queries won / lost against the first whole-map variant.
+pooled: R@1m count, median and mean CPU ms (retrieve + align + integrity, ``time.process_time``),
+each over the window variant's, how many queries took the place search's second pass, and the queries won / lost against the first whole-map variant.
 
 ``--report DATASET:QUERIES`` adds existing whole-town datasets of any seed (held out): for
 reporting settings already chosen, never for choosing them. With ``--base REV`` a variant written ``base:NAME=JSON`` runs the code of git revision ``REV``
@@ -123,7 +123,13 @@ def run_town(path: Path, n: int, variants: dict[str, dict],
             dt = time.process_time() - t
             err = math.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) if r.ok and r.pose is not None else math.inf
             pose = (r.pose.x, r.pose.y, r.pose.yaw) if r.ok and r.pose is not None else None
-            rows[name].append({"id": s.id, "s": dt, "err": err, "p_2m": float(r.p_2m), "pose": pose})
+            # the retrieval's own evidence (margin, best score) and whether the place search took its
+            # second pass (None: not evaluated; else its margin, extra pairs, whether it refined again)
+            ret = r.retrieval
+            rows[name].append({"id": s.id, "s": dt, "err": err, "p_2m": float(r.p_2m), "pose": pose,
+                               "margin": float(ret.margin) if ret is not None else 0.0,
+                               "score": float(ret.best.score) if ret is not None and ret.best is not None else None,
+                               "second": ret.debug.get("place_second_pass") if ret is not None else None})
     return rows
 
 
@@ -138,21 +144,28 @@ def summary(rows: dict[str, list[dict]]) -> list[str]:
     window = next((k for k in names if k.startswith("window")), None)
     base = next((k for k in names if not k.startswith("window")), names[0])
     w = np.median([x["s"] for x in rows[window]]) if window else float("nan")
+    w_mean = np.mean([x["s"] for x in rows[window]]) if window else float("nan")
     out = []
     for name in names:
         r = rows[name]
         hit = [x["err"] <= 1.0 for x in r]
         ref = [x["err"] <= 1.0 for x in rows[base]]
         med = float(np.median([x["s"] for x in r]))
+        mean = float(np.mean([x["s"] for x in r]))
+        second = [x.get("second") for x in r]
+        taken = sum(x is not None for x in second)
+        again = sum(bool(x and x.get("refined")) for x in second)
+        extra = f"  second pass {taken}/{len(r)} (refined again {again})" if taken else ""
         # how far each query's pose moved against the first whole-map variant: two failures have
         # not moved, a failure against a pose has moved without bound
         moved = [_moved(x["pose"], y["pose"]) for x, y in zip(r, rows[base])]
         same = sum(x["pose"] == y["pose"] for x, y in zip(r, rows[base]))
         ratio = np.median([x["s"] / y["s"] for x, y in zip(r, rows[base])])
         out.append(f"  {name:12s} R@1m {sum(hit)}/{len(r)}  median {1000 * med:.0f} ms  x window {med / w:.2f}  "
+                   f"mean {1000 * mean:.0f} ms  x window {mean / w_mean:.2f}  "
                    f"vs {base}: +{sum(h and not b for h, b in zip(hit, ref))} -{sum(b and not h for h, b in zip(hit, ref))}"
                    f"  time x{ratio:.2f}  poses identical {same}, moved > 1 cm {sum(m > 0.01 for m in moved)}, "
-                   f"max moved {max(moved, default=0.0):.3g} m")
+                   f"max moved {max(moved, default=0.0):.3g} m{extra}")
     return out
 
 

@@ -358,6 +358,14 @@ class PyramidRetriever:
         #: of the tuning towns was found from a pair below this fraction of the best; the pairs not
         #: searched keep their rescore score and pose (0: all are searched)
         place_refine_min_ratio: float = option(0.9, ge=0.0, lt=1.0)
+        #: second pass of an unsure place search: when the first pass's margin
+        #: (:attr:`~bevclassic.stages.Retrieval.margin`) is below ``place_second_margin``, the next
+        #: ``place_second_pairs`` pairs in the rescore's order (the places ranked past those the first
+        #: ``place_rescore_pairs`` reached) are rescored too, and when any of them enters the best
+        #: ``max_pairs`` the refine and re-rank run again on the merged pairs; 0: off. Confident
+        #: queries take the first pass's path alone (the same answer at the same cost)
+        place_second_pairs: int = option(0, ge=0)
+        place_second_margin: float = option(0.05, ge=0.0, le=1.0)
 
         def __post_init__(self):
             check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
@@ -416,7 +424,7 @@ class PyramidRetriever:
         "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
         "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
         "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_prior_weight",
-        "place_refine_min_ratio"})
+        "place_refine_min_ratio", "place_second_pairs", "place_second_margin"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -527,17 +535,31 @@ class PyramidRetriever:
         # 1. coarse exhaustive matched filter (or around the best places of a city)
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
-        reach, rescored = cfg.fine_search_m, False
+        reach, rescored, deeper = cfg.fine_search_m, False, None
         if index.places is not None:
-            pairs, surface, coarse_cells = self._place_pairs(qc, qf, index, pc, weights, active, support)
+            pairs, surface, coarse_cells, deeper = self._place_pairs(qc, qf, index, pc, weights, active, support)
             if cfg.place_rescore_pairs > 0:
                 reach, rescored = cfg.place_refine_search_m, True
         else:
             pairs, surface, coarse_cells = self._exhaustive_pairs(qc, index, pc, weights, active, support)
         pairs.sort(key=lambda p: -p[0])
-        pairs = pairs[:cfg.max_pairs]
-        return self._refine(query, qf, qz[0] if qz else None, index, pc, pairs, surface, coarse_cells, weights,
-                            active, support, sep, search_m=reach, rescored=rescored)
+        first = pairs[:cfg.max_pairs]
+        qz0 = qz[0] if qz else None
+        out = self._refine(query, qf, qz0, index, pc, first, surface, coarse_cells, weights, active, support, sep,
+                           search_m=reach, rescored=rescored)
+        if deeper is None or cfg.place_second_pairs == 0 or not out.margin < cfg.place_second_margin:
+            return out
+        # 5. an unsure place search reaches deeper into the places' order: the extra rescored pairs
+        # compete with the first pass's for the refine; when none enters the best max_pairs, the
+        # refine would see the same pairs again and give the same answer
+        extra = deeper(cfg.place_second_pairs)
+        merged = sorted(pairs + extra, key=lambda p: -p[0])[:cfg.max_pairs]
+        second = {"margin": out.margin, "extra_pairs": len(extra), "refined": merged != first}
+        if merged != first:
+            out = self._refine(query, qf, qz0, index, pc, merged, surface, coarse_cells, weights, active, support,
+                               sep, search_m=reach, rescored=rescored)
+        out.debug["place_second_pass"] = second
+        return out
 
     def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter at every position and heading -> (pairs, surface, cell scores)."""
@@ -581,7 +603,7 @@ class PyramidRetriever:
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
-            return [], surface, np.full(pc.grid.shape, -np.inf)
+            return [], surface, np.full(pc.grid.shape, -np.inf), None
         shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
                                             phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
                                             with_distances=True)
@@ -632,25 +654,49 @@ class PyramidRetriever:
             # the distance over the query's own median: its scale varies by query (observed rings,
             # channels) while the coarse scores' spread does not
             rank = rank - cfg.place_prior_weight * dist / med
-        top = np.argsort(-rank, kind="stable")[:wanted]
-        a_b = np.divmod(at[top], span)
-        profiles = vol[top, :, a_b[0], a_b[1]]
-        if heads is not None:  # headings not tested cannot be modes
-            full = np.full((len(top), len(yaws)), -np.inf, np.float32)
-            full[np.arange(len(top))[:, None], heads[top]] = profiles
-            profiles = full
-        modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
-        for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
-            for yaw, s in found:
-                if np.isfinite(s):
-                    pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
-            if cfg.place_rescore_pairs and len(pairs) >= wanted:
-                break
-        if cfg.place_rescore_pairs > 0:
-            pairs = self._rescore_pairs(qf, index, pc, pairs, weights, active, support)
-        return pairs, surface, coarse_cells
+        order = np.argsort(-rank, kind="stable")
 
-    def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support):
+        def mode_pairs(top, wanted):
+            """The heading-mode pairs of the places ``top`` in their order, until ``wanted``
+            (with the rescore) -> (pairs, places used)."""
+            out = []
+            a_b = np.divmod(at[top], span)
+            profiles = vol[top, :, a_b[0], a_b[1]]
+            if heads is not None:  # headings not tested cannot be modes
+                full = np.full((len(top), len(yaws)), -np.inf, np.float32)
+                full[np.arange(len(top))[:, None], heads[top]] = profiles
+                profiles = full
+            modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
+            used = len(top)
+            for n, (p, a, b, found) in enumerate(zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes)):
+                for yaw, s in found:
+                    if np.isfinite(s):
+                        out.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
+                if cfg.place_rescore_pairs and len(out) >= wanted:
+                    used = n + 1
+                    break
+            return out, used
+
+        pairs, used = mode_pairs(order[:wanted], wanted)
+        if cfg.place_rescore_pairs == 0:
+            return pairs, surface, coarse_cells, None
+        by_coarse = sorted(pairs, key=lambda p: -p[0])
+        pairs = self._rescore_pairs(qf, index, pc, by_coarse, weights, active, support)
+
+        def deeper(n: int) -> list:
+            """The next ``n`` pairs of the places' order (the first pass's pairs past its rescore
+            budget first), rescored; [] when off or none are left."""
+            if n <= 0:
+                return []
+            more = by_coarse[cfg.place_rescore_pairs:]
+            if len(more) < n:
+                more += mode_pairs(order[used:used + n], n - len(more))[0]
+            return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
+
+        return pairs, surface, coarse_cells, deeper
+
+    def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support, *,
+                       limit: int | None = None):
         """The best ``place_rescore_pairs`` of ``pairs`` by coarse score, each scored again by the fine
         level's masked NCC over +-``place_rescore_m`` at its heading and +-``place_rescore_span_deg``;
         returned as pairs at that refined pose with that score (the coarse order is replaced).
@@ -659,7 +705,7 @@ class PyramidRetriever:
         the truth; the 2 m NCC tells them apart far better, at a fraction of a full refine
         per pair (``eval/results/city_scale_notes.md``)."""
         cfg = self.config
-        pairs = sorted(pairs, key=lambda p: -p[0])[:cfg.place_rescore_pairs]
+        pairs = sorted(pairs, key=lambda p: -p[0])[:cfg.place_rescore_pairs if limit is None else limit]
         if not pairs:
             return pairs
         pf = index.positions("fine")
