@@ -82,6 +82,35 @@ def test_off_and_sure_queries_keep_the_first_pass(town, map_index):
     assert len(calls) == 1 and res.best.pose == sure.best.pose and "place_second_pass" not in res.debug
 
 
+def test_deeper_shortlist_adds_places_the_first_shortlist_lacks(town, map_index):
+    # with a shortlist of 2 places the first pass has no pairs left past its budget: the second pass
+    # alone adds none, with place_second_candidates it rescores pairs of other places (> a place
+    # separation from both shortlisted places), and the truth it had still wins
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_candidates=2))
+    view = r.view(map_index, GRID)
+    q = render_query(town, FOUND, EgoFrame((200, 200), 0.5))
+    first = r.retrieve(q, view)
+    assert _err(first, FOUND) < 1.0 and first.margin < 1.0
+    got = {}
+    for deep in (0, 60):
+        r2 = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_candidates=2,
+                                                      place_second_pairs=20, place_second_margin=1.0,
+                                                      place_second_candidates=deep))
+        rescore, calls = r2._rescore_pairs, []
+        r2._rescore_pairs = lambda *a, **k: calls.append(rescore(*a, **k)) or calls[-1]
+        res = r2.retrieve(q, view)
+        got[deep] = (res, calls)
+        assert _err(res, FOUND) < 1.0
+    assert got[0][0].debug["place_second_pass"]["extra_pairs"] == 0 and len(got[0][1][1]) == 0
+    res, calls = got[60]
+    assert res.debug["place_second_pass"]["extra_pairs"] == len(calls[1]) == 20
+    pc = view.positions("coarse")
+    first_xy = pc.world([p[1] for p in calls[0]], [p[2] for p in calls[0]])
+    extra_xy = pc.world([p[1] for p in calls[1]], [p[2] for p in calls[1]])
+    far = [min(math.hypot(x - a, y - b) for a, b in first_xy) for x, y in extra_xy]
+    assert min(far) > r.config.place_separation_m / 2, far
+
+
 def test_second_pass_leaves_the_window_search_alone(town):
     # a window below place_search_min_km2 is searched exhaustively: no second pass at any margin
     q = render_query(town, HIDDEN, EgoFrame((200, 200), 0.5))
@@ -96,7 +125,8 @@ def test_second_pass_leaves_the_window_search_alone(town):
 
 @pytest.mark.parametrize("opts, name", [({"place_second_pairs": -1}, "place_second_pairs"),
                                         ({"place_second_margin": -0.1}, "place_second_margin"),
-                                        ({"place_second_margin": 1.5}, "place_second_margin")])
+                                        ({"place_second_margin": 1.5}, "place_second_margin"),
+                                        ({"place_second_candidates": -1}, "place_second_candidates")])
 def test_bad_second_pass_options_raise(opts, name):
     with pytest.raises(ValueError, match=name):
         PyramidRetriever.Config(**opts)

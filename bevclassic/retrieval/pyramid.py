@@ -366,6 +366,10 @@ class PyramidRetriever:
         #: queries take the first pass's path alone (the same answer at the same cost)
         place_second_pairs: int = option(0, ge=0)
         place_second_margin: float = option(0.05, ge=0.0, le=1.0)
+        #: the second pass also ranks the places of a deeper shortlist (``place_second_candidates``
+        #: nearest in descriptor space, those not in the first) among the first's rest; <=
+        #: ``place_candidates``: the first shortlist only
+        place_second_candidates: int = option(0, ge=0)
 
         def __post_init__(self):
             check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
@@ -424,7 +428,8 @@ class PyramidRetriever:
         "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
         "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
         "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_prior_weight",
-        "place_refine_min_ratio", "place_second_pairs", "place_second_margin"})
+        "place_refine_min_ratio", "place_second_pairs", "place_second_margin",
+        "place_second_candidates"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -607,12 +612,7 @@ class PyramidRetriever:
         shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
                                             phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
                                             with_distances=True)
-        chosen = index.places.xy[shortlist]
         yaws = C.yaw_grid(cfg.coarse_rotations)
-        heads = None
-        if cfg.place_headings > 0:
-            heads = P.heading_indices(index.places.heading_profiles(qd, shortlist, yaws), cfg.place_headings,
-                                      cfg.place_heading_spread)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = support
         vals, wts = self._turned_templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc)
@@ -620,12 +620,22 @@ class PyramidRetriever:
         q = _matched_templates(vals, wts, weights, active, groups)
         t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
         span = 2 * t + 1
-        ci, cj = np.array(pc.indices_of(chosen), int).reshape(-1, 2).T
-        ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
-        # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
-        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads,
-                                     run=1 if heads is None else 2 * cfg.place_heading_spread + 1)
-        best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
+
+        def filtered(places):
+            """The 4 m matched filter around ``places`` (place indices) at their headings ->
+            (headings or None, rows, columns, (P, headings, span, span) scores, (P, span^2) best)."""
+            hd = None
+            if cfg.place_headings > 0:
+                hd = P.heading_indices(index.places.heading_profiles(qd, places, yaws), cfg.place_headings,
+                                       cfg.place_heading_spread)
+            ci, cj = np.array(pc.indices_of(index.places.xy[places]), int).reshape(-1, 2).T
+            ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
+            # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
+            vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, hd,
+                                         run=1 if hd is None else 2 * cfg.place_heading_spread + 1)
+            return hd, ci, cj, vol, vol.max(1).reshape(len(ci), -1)
+
+        heads, ci, cj, vol, best = filtered(shortlist)
         off = np.arange(span) - t
         rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
         cols = (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)
@@ -656,15 +666,17 @@ class PyramidRetriever:
             rank = rank - cfg.place_prior_weight * dist / med
         order = np.argsort(-rank, kind="stable")
 
-        def mode_pairs(top, wanted):
-            """The heading-mode pairs of the places ``top`` in their order, until ``wanted``
-            (with the rescore) -> (pairs, places used)."""
-            out = []
+        def mode_pairs(part, top, wanted):
+            """The heading-mode pairs of the places ``top`` of ``part`` (:func:`filtered`'s) in their
+            order, until ``wanted`` (with the rescore; None: all) -> (pairs, places used, each
+            pair's place)."""
+            hd, ci, cj, vol, at = part
+            out, owner = [], []
             a_b = np.divmod(at[top], span)
             profiles = vol[top, :, a_b[0], a_b[1]]
-            if heads is not None:  # headings not tested cannot be modes
+            if hd is not None:  # headings not tested cannot be modes
                 full = np.full((len(top), len(yaws)), -np.inf, np.float32)
-                full[np.arange(len(top))[:, None], heads[top]] = profiles
+                full[np.arange(len(top))[:, None], hd[top]] = profiles
                 profiles = full
             modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
             used = len(top)
@@ -672,12 +684,14 @@ class PyramidRetriever:
                 for yaw, s in found:
                     if np.isfinite(s):
                         out.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
-                if cfg.place_rescore_pairs and len(out) >= wanted:
+                        owner.append(p)
+                if cfg.place_rescore_pairs and wanted is not None and len(out) >= wanted:
                     used = n + 1
                     break
-            return out, used
+            return out, used, owner
 
-        pairs, used = mode_pairs(order[:wanted], wanted)
+        first = (heads, ci, cj, vol, at)
+        pairs, used, _ = mode_pairs(first, order[:wanted], wanted)
         if cfg.place_rescore_pairs == 0:
             return pairs, surface, coarse_cells, None
         by_coarse = sorted(pairs, key=lambda p: -p[0])
@@ -685,12 +699,33 @@ class PyramidRetriever:
 
         def deeper(n: int) -> list:
             """The next ``n`` pairs of the places' order (the first pass's pairs past its rescore
-            budget first), rescored; [] when off or none are left."""
+            budget first; with ``place_second_candidates`` the places of the deeper shortlist
+            ranked among the rest of the first), rescored; [] when off or none are left."""
             if n <= 0:
                 return []
             more = by_coarse[cfg.place_rescore_pairs:]
-            if len(more) < n:
-                more += mode_pairs(order[used:used + n], n - len(more))[0]
+            need = n - len(more)
+            if need <= 0:
+                return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
+            rest = order[used:used + need]
+            got, _, owner = mode_pairs(first, rest, None)
+            keys = list(rank[owner])
+            if cfg.place_second_candidates > cfg.place_candidates:
+                pool = int(math.ceil(cfg.place_phase_pool * cfg.place_second_candidates / cfg.place_candidates))
+                deep, d2 = index.places.best(qd, cfg.place_second_candidates, cfg.place_separation_m,
+                                             phase_weight=cfg.place_phase_weight, pool=pool, with_distances=True)
+                new = ~np.isin(deep, shortlist)
+                deep, d2 = deep[new], np.maximum(d2[new], 0.0)
+                if len(deep):
+                    part = filtered(deep)
+                    r2 = part[4].max(1)
+                    if cfg.place_prior_weight > 0 and med > 0:  # on the first shortlist's scale
+                        r2 = r2 - cfg.place_prior_weight * d2 / med
+                    top2 = np.argsort(-r2, kind="stable")[:need]
+                    got2, _, owner2 = mode_pairs(part[:4] + (part[4].argmax(1),), top2, None)
+                    got, keys = got + got2, keys + list(r2[owner2])
+            take = np.argsort(-np.asarray(keys, float), kind="stable")[:need]
+            more += [got[k] for k in take]
             return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
 
         return pairs, surface, coarse_cells, deeper
