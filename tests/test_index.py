@@ -169,7 +169,7 @@ def test_query_options_leave_the_map_index_and_its_key_alone(tmp_path, town, bui
                "place_heading_spread": 0, "place_min_coverage": 0.3, "place_rescore_pairs": 50,
                "place_rescore_m": 1.0, "place_rescore_span_deg": 2.5, "place_refine_search_m": 2.0,
                "place_prior_weight": 0.0, "place_refine_min_ratio": 0.5,
-               "place_second_pairs": 100, "place_second_margin": 0.2, "place_second_candidates": 1600}
+               "place_second_pairs": 100, "place_second_margin": 0.2, "place_second_candidates": 0}
     assert set(changed) == PyramidRetriever.QUERY_OPTIONS  # a new query option needs a value here
     r, mi = built
     other = PyramidRetriever(PyramidRetriever.Config(**changed))

@@ -31,6 +31,8 @@ def map_index(town):
 
 
 def _retrieve(town, map_index, pose, **opts):
+    # the first pass alone unless the options ask for the second
+    opts = {"place_second_pairs": 0, **opts}
     r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_rescore_pairs=2,
                                                  place_prior_weight=0.0, **opts))
     rescore, calls = r._rescore_pairs, []
@@ -48,7 +50,9 @@ def test_second_pass_finds_the_truth_the_first_pass_budget_cannot_reach(town, ma
     assert _err(first, HIDDEN) > 100.0 and len(calls) == 1 and len(calls[0]) <= 2
     assert "place_second_pass" not in first.debug
     assert first.margin < 0.5  # the look-alike is no sure answer
-    res, calls = _retrieve(town, map_index, HIDDEN, place_second_pairs=20, place_second_margin=0.5)
+    # the first shortlist's own places only (its rest holds the truth)
+    res, calls = _retrieve(town, map_index, HIDDEN, place_second_pairs=20, place_second_margin=0.5,
+                           place_second_candidates=0)
     second = res.debug["place_second_pass"]
     assert second == {"margin": first.margin, "extra_pairs": len(calls[1]), "refined": True}
     assert len(calls) == 2 and 0 < len(calls[1]) <= 20
@@ -86,7 +90,7 @@ def test_deeper_shortlist_adds_places_the_first_shortlist_lacks(town, map_index)
     # with a shortlist of 2 places the first pass has no pairs left past its budget: the second pass
     # alone adds none, with place_second_candidates it rescores pairs of other places (> a place
     # separation from both shortlisted places), and the truth it had still wins
-    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_candidates=2))
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_candidates=2, place_second_pairs=0))
     view = r.view(map_index, GRID)
     q = render_query(town, FOUND, EgoFrame((200, 200), 0.5))
     first = r.retrieve(q, view)
@@ -144,4 +148,5 @@ def test_unknown_or_out_of_range_option_raises_through_the_config():
     assert (cfg.place_second_pairs, cfg.place_second_margin) == (100, 0.1)
     # query-only: changing them does not rebuild a city's map index
     assert {"place_second_pairs", "place_second_margin"} <= PyramidRetriever.QUERY_OPTIONS
-    assert PyramidRetriever.Config().place_second_pairs == 0  # off by default
+    cfg = PyramidRetriever.Config()  # on by default, the tuned setting
+    assert (cfg.place_second_pairs, cfg.place_second_margin, cfg.place_second_candidates) == (500, 0.03, 1600)

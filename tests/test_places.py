@@ -212,8 +212,9 @@ def test_descriptor_prior_sends_the_true_place_when_one_place_is_rescored():
     mi = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0)).prepare_map(town)
     errs = {}
     for w in (0.0, 0.3):
+        # (the first pass alone: the second pass reaches the truth without the prior too)
         r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_rescore_pairs=2,
-                                                     place_prior_weight=w))
+                                                     place_prior_weight=w, place_second_pairs=0))
         view = r.view(mi, grid)
         for pose in poses:
             res = r.retrieve(render_query(town, pose, EgoFrame((200, 200), 0.5)), view)
@@ -503,7 +504,8 @@ def test_refine_ratio_zero_searches_every_rescored_pair_also_below_zero():
     town = toy_town(seed=3, size_m=400.0)
     grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
     q = render_query(town, Pose2D(203.0, 196.0, 0.7), EgoFrame((200, 200), 0.5))
-    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_refine_min_ratio=0.0))
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_refine_min_ratio=0.0,
+                                                 place_second_pairs=0))
     rescore = r._rescore_pairs
 
     def with_a_negative(*a, **k):  # the best three rescored pairs, the third scoring below 0

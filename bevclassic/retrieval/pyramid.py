@@ -361,15 +361,17 @@ class PyramidRetriever:
         #: second pass of an unsure place search: when the first pass's margin
         #: (:attr:`~bevclassic.stages.Retrieval.margin`) is below ``place_second_margin``, the next
         #: ``place_second_pairs`` pairs in the rescore's order (the places ranked past those the first
-        #: ``place_rescore_pairs`` reached) are rescored too, and when any of them enters the best
-        #: ``max_pairs`` the refine and re-rank run again on the merged pairs; 0: off. Confident
-        #: queries take the first pass's path alone (the same answer at the same cost)
-        place_second_pairs: int = option(0, ge=0)
-        place_second_margin: float = option(0.05, ge=0.0, le=1.0)
-        #: the second pass also ranks the places of a deeper shortlist (``place_second_candidates``
-        #: nearest in descriptor space, those not in the first) among the first's rest; <=
-        #: ``place_candidates``: the first shortlist only
-        place_second_candidates: int = option(0, ge=0)
+        #: ``place_rescore_pairs`` reached, and with ``place_second_candidates`` > ``place_candidates``
+        #: the places of that deeper shortlist not in the first, ranked among them on the first's
+        #: scale) are rescored too, and when any of them enters the best ``max_pairs`` the refine and
+        #: re-rank run again on the merged pairs; 0 pairs: off. Confident queries take the first
+        #: pass's path alone (the same answer at the same cost). Below a margin of 0.03 lie nearly
+        #: all of the first pass's misses and few of its finds on the tuning towns, and the second
+        #: pass finds queries the first cannot reach (eval/results/city_scale_notes.md, "Session 12,
+        #: adapt12")
+        place_second_pairs: int = option(500, ge=0)
+        place_second_margin: float = option(0.03, ge=0.0, le=1.0)
+        place_second_candidates: int = option(1600, ge=0)
 
         def __post_init__(self):
             check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
@@ -714,7 +716,10 @@ class PyramidRetriever:
                 pool = int(math.ceil(cfg.place_phase_pool * cfg.place_second_candidates / cfg.place_candidates))
                 deep, d2 = index.places.best(qd, cfg.place_second_candidates, cfg.place_separation_m,
                                              phase_weight=cfg.place_phase_weight, pool=pool, with_distances=True)
-                new = ~np.isin(deep, shortlist)
+                # one place per block: a block the first shortlist holds is not searched again (with
+                # its larger phase pool the deeper shortlist may name another place of it)
+                blocks = index.places._blocks(cfg.place_separation_m)
+                new = ~np.isin(blocks[deep], blocks[shortlist])
                 deep, d2 = deep[new], np.maximum(d2[new], 0.0)
                 if len(deep):
                     part = filtered(deep)
