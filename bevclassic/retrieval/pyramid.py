@@ -30,6 +30,10 @@
    pose it gives decides the cell near a cell boundary. When the margin after step 3
    is already ``final_skip_margin`` or more, only the best place is re-searched (to
    sharpen its pose).
+5. **Second pass** (the place search of a city only): when the answer's margin is below
+   ``place_second_margin``, more of the places' pairs (and the places of a deeper shortlist)
+   are rescored, merged with the first pass's and refined and re-ranked again; a confident
+   answer is returned as the first pass gave it.
 
 Every level scores the same *active* channels: those the query observed at least
 ``min_channel_area_m2`` of (:func:`~bevclassic.retrieval._features.channel_structure_m2`).
@@ -601,7 +605,10 @@ class PyramidRetriever:
     def _place_pairs(self, qc, qf, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter around the places whose ring descriptors are nearest the query's
         (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); ``place_rescore_pairs`` pairs of
-        the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
+        the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`).
+
+        Returns (pairs, surface, cell scores, deeper): ``deeper(n)`` gives the second pass's ``n``
+        next pairs, rescored (None without the rescore or without places)."""
         cfg = self.config
         # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
         # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
