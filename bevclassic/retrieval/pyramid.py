@@ -30,6 +30,10 @@
    pose it gives decides the cell near a cell boundary. When the margin after step 3
    is already ``final_skip_margin`` or more, only the best place is re-searched (to
    sharpen its pose).
+5. **Second pass** (the place search of a city only): when the answer's margin is below
+   ``place_second_margin``, more of the places' pairs (and the places of a deeper shortlist)
+   are rescored, merged with the first pass's and refined and re-ranked again; a confident
+   answer is returned as the first pass gave it.
 
 Every level scores the same *active* channels: those the query observed at least
 ``min_channel_area_m2`` of (:func:`~bevclassic.retrieval._features.channel_structure_m2`).
@@ -358,6 +362,20 @@ class PyramidRetriever:
         #: of the tuning towns was found from a pair below this fraction of the best; the pairs not
         #: searched keep their rescore score and pose (0: all are searched)
         place_refine_min_ratio: float = option(0.9, ge=0.0, lt=1.0)
+        #: second pass of an unsure place search: when the first pass's margin
+        #: (:attr:`~bevclassic.stages.Retrieval.margin`) is below ``place_second_margin``, the next
+        #: ``place_second_pairs`` pairs in the rescore's order (the places ranked past those the first
+        #: ``place_rescore_pairs`` reached, and with ``place_second_candidates`` > ``place_candidates``
+        #: the places of that deeper shortlist not in the first, ranked among them on the first's
+        #: scale) are rescored too, and when any of them enters the best ``max_pairs`` the refine and
+        #: re-rank run again on the merged pairs; 0 pairs: off. Confident queries take the first
+        #: pass's path alone (the same answer at the same cost). Below a margin of 0.03 lie nearly
+        #: all of the first pass's misses and few of its finds on the tuning towns, and the second
+        #: pass finds queries the first cannot reach (eval/results/city_scale_notes.md, "Session 12,
+        #: adapt12")
+        place_second_pairs: int = option(500, ge=0)
+        place_second_margin: float = option(0.03, ge=0.0, le=1.0)
+        place_second_candidates: int = option(1600, ge=0)
 
         def __post_init__(self):
             check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
@@ -416,7 +434,8 @@ class PyramidRetriever:
         "place_search_min_km2", "place_candidates", "place_separation_m", "place_search_m", "place_phase_weight",
         "place_phase_pool", "place_headings", "place_heading_spread", "place_min_coverage", "place_rescore_pairs",
         "place_rescore_m", "place_rescore_span_deg", "place_refine_search_m", "place_prior_weight",
-        "place_refine_min_ratio"})
+        "place_refine_min_ratio", "place_second_pairs", "place_second_margin",
+        "place_second_candidates"})
 
     def __init__(self, config: "PyramidRetriever.Config | None" = None):
         self.config = config or self.Config()
@@ -527,17 +546,31 @@ class PyramidRetriever:
         # 1. coarse exhaustive matched filter (or around the best places of a city)
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
-        reach, rescored = cfg.fine_search_m, False
+        reach, rescored, deeper = cfg.fine_search_m, False, None
         if index.places is not None:
-            pairs, surface, coarse_cells = self._place_pairs(qc, qf, index, pc, weights, active, support)
+            pairs, surface, coarse_cells, deeper = self._place_pairs(qc, qf, index, pc, weights, active, support)
             if cfg.place_rescore_pairs > 0:
                 reach, rescored = cfg.place_refine_search_m, True
         else:
             pairs, surface, coarse_cells = self._exhaustive_pairs(qc, index, pc, weights, active, support)
         pairs.sort(key=lambda p: -p[0])
-        pairs = pairs[:cfg.max_pairs]
-        return self._refine(query, qf, qz[0] if qz else None, index, pc, pairs, surface, coarse_cells, weights,
-                            active, support, sep, search_m=reach, rescored=rescored)
+        first = pairs[:cfg.max_pairs]
+        qz0 = qz[0] if qz else None
+        out = self._refine(query, qf, qz0, index, pc, first, surface, coarse_cells, weights, active, support, sep,
+                           search_m=reach, rescored=rescored)
+        if deeper is None or cfg.place_second_pairs == 0 or not out.margin < cfg.place_second_margin:
+            return out
+        # 5. an unsure place search reaches deeper into the places' order: the extra rescored pairs
+        # compete with the first pass's for the refine; when none enters the best max_pairs, the
+        # refine would see the same pairs again and give the same answer
+        extra = deeper(cfg.place_second_pairs)
+        merged = sorted(pairs + extra, key=lambda p: -p[0])[:cfg.max_pairs]
+        second = {"margin": out.margin, "extra_pairs": len(extra), "refined": merged != first}
+        if merged != first:
+            out = self._refine(query, qf, qz0, index, pc, merged, surface, coarse_cells, weights, active, support,
+                               sep, search_m=reach, rescored=rescored)
+        out.debug["place_second_pass"] = second
+        return out
 
     def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter at every position and heading -> (pairs, surface, cell scores)."""
@@ -572,7 +605,10 @@ class PyramidRetriever:
     def _place_pairs(self, qc, qf, index: PyramidIndex, pc, weights, active, support):
         """Coarse matched filter around the places whose ring descriptors are nearest the query's
         (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); ``place_rescore_pairs`` pairs of
-        the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`)."""
+        the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`).
+
+        Returns (pairs, surface, cell scores, deeper): ``deeper(n)`` gives the second pass's ``n``
+        next pairs, rescored (None without the rescore or without places)."""
         cfg = self.config
         # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
         # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
@@ -581,16 +617,11 @@ class PyramidRetriever:
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
-            return [], surface, np.full(pc.grid.shape, -np.inf)
+            return [], surface, np.full(pc.grid.shape, -np.inf), None
         shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
                                             phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
                                             with_distances=True)
-        chosen = index.places.xy[shortlist]
         yaws = C.yaw_grid(cfg.coarse_rotations)
-        heads = None
-        if cfg.place_headings > 0:
-            heads = P.heading_indices(index.places.heading_profiles(qd, shortlist, yaws), cfg.place_headings,
-                                      cfg.place_heading_spread)
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = support
         vals, wts = self._turned_templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc)
@@ -598,12 +629,22 @@ class PyramidRetriever:
         q = _matched_templates(vals, wts, weights, active, groups)
         t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
         span = 2 * t + 1
-        ci, cj = np.array(pc.indices_of(chosen), int).reshape(-1, 2).T
-        ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
-        # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
-        vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, heads,
-                                     run=1 if heads is None else 2 * cfg.place_heading_spread + 1)
-        best = vol.max(1).reshape(len(ci), -1)  # (P, span * span)
+
+        def filtered(places):
+            """The 4 m matched filter around ``places`` (place indices) at their headings ->
+            (headings or None, rows, columns, (P, headings, span, span) scores, (P, span^2) best)."""
+            hd = None
+            if cfg.place_headings > 0:
+                hd = P.heading_indices(index.places.heading_profiles(qd, places, yaws), cfg.place_headings,
+                                       cfg.place_heading_spread)
+            ci, cj = np.array(pc.indices_of(index.places.xy[places]), int).reshape(-1, 2).T
+            ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
+            # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
+            vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, hd,
+                                         run=1 if hd is None else 2 * cfg.place_heading_spread + 1)
+            return hd, ci, cj, vol, vol.max(1).reshape(len(ci), -1)
+
+        heads, ci, cj, vol, best = filtered(shortlist)
         off = np.arange(span) - t
         rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
         cols = (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)
@@ -632,25 +673,77 @@ class PyramidRetriever:
             # the distance over the query's own median: its scale varies by query (observed rings,
             # channels) while the coarse scores' spread does not
             rank = rank - cfg.place_prior_weight * dist / med
-        top = np.argsort(-rank, kind="stable")[:wanted]
-        a_b = np.divmod(at[top], span)
-        profiles = vol[top, :, a_b[0], a_b[1]]
-        if heads is not None:  # headings not tested cannot be modes
-            full = np.full((len(top), len(yaws)), -np.inf, np.float32)
-            full[np.arange(len(top))[:, None], heads[top]] = profiles
-            profiles = full
-        modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
-        for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
-            for yaw, s in found:
-                if np.isfinite(s):
-                    pairs.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
-            if cfg.place_rescore_pairs and len(pairs) >= wanted:
-                break
-        if cfg.place_rescore_pairs > 0:
-            pairs = self._rescore_pairs(qf, index, pc, pairs, weights, active, support)
-        return pairs, surface, coarse_cells
+        order = np.argsort(-rank, kind="stable")
 
-    def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support):
+        def mode_pairs(part, top, wanted):
+            """The heading-mode pairs of the places ``top`` of ``part`` (:func:`filtered`'s) in their
+            order, until ``wanted`` (with the rescore; None: all) -> (pairs, places used, each
+            pair's place)."""
+            hd, ci, cj, vol, at = part
+            out, owner = [], []
+            a_b = np.divmod(at[top], span)
+            profiles = vol[top, :, a_b[0], a_b[1]]
+            if hd is not None:  # headings not tested cannot be modes
+                full = np.full((len(top), len(yaws)), -np.inf, np.float32)
+                full[np.arange(len(top))[:, None], hd[top]] = profiles
+                profiles = full
+            modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
+            used = len(top)
+            for n, (p, a, b, found) in enumerate(zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes)):
+                for yaw, s in found:
+                    if np.isfinite(s):
+                        out.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
+                        owner.append(p)
+                if cfg.place_rescore_pairs and wanted is not None and len(out) >= wanted:
+                    used = n + 1
+                    break
+            return out, used, owner
+
+        first = (heads, ci, cj, vol, at)
+        pairs, used, _ = mode_pairs(first, order[:wanted], wanted)
+        if cfg.place_rescore_pairs == 0:
+            return pairs, surface, coarse_cells, None
+        by_coarse = sorted(pairs, key=lambda p: -p[0])
+        pairs = self._rescore_pairs(qf, index, pc, by_coarse, weights, active, support)
+
+        def deeper(n: int) -> list:
+            """The next ``n`` pairs of the places' order (the first pass's pairs past its rescore
+            budget first; with ``place_second_candidates`` the places of the deeper shortlist
+            ranked among the rest of the first), rescored; [] when off or none are left."""
+            if n <= 0:
+                return []
+            more = by_coarse[cfg.place_rescore_pairs:]
+            need = n - len(more)
+            if need <= 0:
+                return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
+            rest = order[used:used + need]
+            got, _, owner = mode_pairs(first, rest, None)
+            keys = list(rank[owner])
+            if cfg.place_second_candidates > cfg.place_candidates:
+                pool = int(math.ceil(cfg.place_phase_pool * cfg.place_second_candidates / cfg.place_candidates))
+                deep, d2 = index.places.best(qd, cfg.place_second_candidates, cfg.place_separation_m,
+                                             phase_weight=cfg.place_phase_weight, pool=pool, with_distances=True)
+                # one place per block: a block the first shortlist holds is not searched again (with
+                # its larger phase pool the deeper shortlist may name another place of it)
+                blocks = index.places._blocks(cfg.place_separation_m)
+                new = ~np.isin(blocks[deep], blocks[shortlist])
+                deep, d2 = deep[new], np.maximum(d2[new], 0.0)
+                if len(deep):
+                    part = filtered(deep)
+                    r2 = part[4].max(1)
+                    if cfg.place_prior_weight > 0 and med > 0:  # on the first shortlist's scale
+                        r2 = r2 - cfg.place_prior_weight * d2 / med
+                    top2 = np.argsort(-r2, kind="stable")[:need]
+                    got2, _, owner2 = mode_pairs(part[:4] + (part[4].argmax(1),), top2, None)
+                    got, keys = got + got2, keys + list(r2[owner2])
+            take = np.argsort(-np.asarray(keys, float), kind="stable")[:need]
+            more += [got[k] for k in take]
+            return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
+
+        return pairs, surface, coarse_cells, deeper
+
+    def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support, *,
+                       limit: int | None = None):
         """The best ``place_rescore_pairs`` of ``pairs`` by coarse score, each scored again by the fine
         level's masked NCC over +-``place_rescore_m`` at its heading and +-``place_rescore_span_deg``;
         returned as pairs at that refined pose with that score (the coarse order is replaced).
@@ -659,7 +752,7 @@ class PyramidRetriever:
         the truth; the 2 m NCC tells them apart far better, at a fraction of a full refine
         per pair (``eval/results/city_scale_notes.md``)."""
         cfg = self.config
-        pairs = sorted(pairs, key=lambda p: -p[0])[:cfg.place_rescore_pairs]
+        pairs = sorted(pairs, key=lambda p: -p[0])[:cfg.place_rescore_pairs if limit is None else limit]
         if not pairs:
             return pairs
         pf = index.positions("fine")
