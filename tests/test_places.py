@@ -159,7 +159,7 @@ def test_places_rank_the_true_place_among_the_best_blocks_of_a_town():
     r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0))
     cfg = r.config
     index = r.view(r.prepare_map(town), SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0))
-    blocks = len(np.unique(index.places._blocks(cfg.place_separation_m)))
+    blocks = len(np.unique(index.places.blocks(cfg.place_separation_m)))
     poses = [Pose2D(203.0, 196.0, 0.7), Pose2D(120.0, 260.0, -2.0), Pose2D(300.0, 110.0, 2.5),
              Pose2D(80.0, 90.0, 1.2), Pose2D(250.0, 320.0, -0.4), Pose2D(150.0, 150.0, 3.0)]
     ranks, errs = [], []

@@ -108,7 +108,7 @@ class PlaceIndex:
                 d2 = d2[part]
         if phase_weight > 0 and pool > 0 and m > 0:
             d2 = d2 + phase_weight * self.phase_distances(q, part)
-        blocks = self._blocks(block_m)[part]
+        blocks = self.blocks(block_m)[part]
         m = len(d2)
         take = min(m, 32 * n)
         while True:
@@ -223,7 +223,9 @@ class PlaceIndex:
         keep = np.argpartition(d, k - 1)[:k]
         return cand[keep], d[keep]
 
-    def _blocks(self, block_m: float) -> np.ndarray:
+    def blocks(self, block_m: float) -> np.ndarray:
+        """(N,) int64 id of each place's ``block_m`` square of the map (cached): :meth:`best` keeps one
+        place per block, and a second shortlist skips the blocks a first one holds."""
         key = ("blocks", float(block_m))
         if key not in self._cache:
             lo = self.xy.min(0) if len(self.xy) else np.zeros(2, np.float32)

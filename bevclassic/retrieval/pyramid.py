@@ -725,7 +725,7 @@ class PyramidRetriever:
                                              phase_weight=cfg.place_phase_weight, pool=pool, with_distances=True)
                 # one place per block: a block the first shortlist holds is not searched again (with
                 # its larger phase pool the deeper shortlist may name another place of it)
-                blocks = index.places._blocks(cfg.place_separation_m)
+                blocks = index.places.blocks(cfg.place_separation_m)
                 new = ~np.isin(blocks[deep], blocks[shortlist])
                 deep, d2 = deep[new], np.maximum(d2[new], 0.0)
                 if len(deep):
