@@ -442,6 +442,10 @@ def test_bad_place_descriptor_options_raise():
         with pytest.raises(ValueError, match=r"place_noise\['walkway'\]"):
             PyramidRetriever.Config(place_noise=bad)
     # built directly, a config still keeps its options' ranges (-5 pairs took every place but five)
+    # headings beyond 720 only cost memory (3600 took 1.4 GB on a 500 m window)
+    with pytest.raises(ValueError, match=r"coarse_rotations must be in \[4, 720\], got 3600"):
+        PyramidRetriever.Config(coarse_rotations=3600)
+    assert PyramidRetriever.Config(coarse_rotations=720).coarse_rotations == 720
     for bad in ({"place_rescore_pairs": -5}, {"place_headings": -1}, {"place_candidates": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             PyramidRetriever.Config(**bad)

@@ -238,6 +238,10 @@ class PyramidMapIndex:
         return sum(a.nbytes for a in self.arrays().values())
 
 
+#: most coarse headings (memory grows with each; see PyramidRetriever.Config.__post_init__)
+MAX_COARSE_ROTATIONS = 720
+
+
 @register("retriever", "pyramid")
 class PyramidRetriever:
     """Coarse exhaustive matched filter -> peaks -> exact masked NCC locally -> re-rank (the default)."""
@@ -349,9 +353,10 @@ class PyramidRetriever:
         #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
-        #: score ranks them for the refine; 0: off (250: with the descriptor prior the pairs past
-        #: 250 have not held a found query on the tuning towns, eval/results/city_scale_notes.md)
-        place_rescore_pairs: int = option(250, ge=0)
+        #: score ranks them for the refine; 0: off (150: with the second pass below, an unsure query
+        #: reaches the pairs past them anyway, and a confident one rarely needs them; "Session 12,
+        #: adapt12" in eval/results/city_scale_notes.md)
+        place_rescore_pairs: int = option(150, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
@@ -401,8 +406,10 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
-            if self.coarse_rotations < 4:
-                raise ValueError(f"coarse_rotations must be >= 4, got {self.coarse_rotations}")
+            # the coarse volume holds a map-sized surface per heading (~0.34 MB each on a 500 m window, far
+            # more on a city): 720 (0.5 deg, finer than a 4 m lattice can tell apart) bounds the memory
+            if not 4 <= self.coarse_rotations <= MAX_COARSE_ROTATIONS:
+                raise ValueError(f"coarse_rotations must be in [4, {MAX_COARSE_ROTATIONS}], got {self.coarse_rotations}")
             if self.place_headings > self.coarse_rotations:
                 raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
                                  f"got {self.place_headings}")
