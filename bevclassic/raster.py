@@ -36,6 +36,9 @@ MARKING_CLASSES: tuple[str, ...] = ("ped_crossing", "stop_line", "divider")
 # --- the one raster-size guard --------------------------------------------------------------
 #: environment variable holding the raster-size limit in MiB (``--max-raster-mb`` sets it per run)
 MAX_RASTER_ENV = "BEVCLASSIC_MAX_RASTER_MB"
+#: how the refusal says to raise the limit: the environment variable works for every command and
+#: the library (only some commands have ``--max-raster-mb``; the CLI adds it where it exists)
+RAISE_LIMIT_HINT = f"raise the limit with the environment variable {MAX_RASTER_ENV}=MiB"
 #: default limit of one raster allocation, MiB. 2 GiB: a 6-class map rasterizes at ~3 bytes per
 #: pixel and class, so this is ~110 Mpx (a 5 km x 5 km city at 0.5 m/px; every real map of the
 #: project is under 25 Mpx) and leaves room on an 8-16 GB laptop; a window of 20 km x 20 km at
@@ -106,10 +109,11 @@ def check_raster_size(shape: Sequence[int], channels: int = 1, bytes_per_value: 
     n = float(h) * float(w) * max(int(channels), 1) * float(bytes_per_value)
     limit = max_raster_mb()
     if n > limit * 2 ** 20:
+        size = f"{n / 2 ** 30:.2f} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.1f} MiB"
         raise RasterTooLargeError(
-            f"{what} would be {w} x {h} px x {channels} layer(s), about {n / 2 ** 30:.2f} GiB, above the "
-            f"{limit:g} MiB raster limit; use a smaller window or a coarser resolution, or raise the limit "
-            f"with --max-raster-mb or {MAX_RASTER_ENV}", file=file, line=line, key=key)
+            f"{what} would be {w} x {h} px x {channels} layer(s), about {size}, above the "
+            f"{limit:g} MiB raster limit; use a smaller window or a coarser resolution, or "
+            f"{RAISE_LIMIT_HINT}", file=file, line=line, key=key)
     return int(n)
 
 

@@ -878,3 +878,80 @@ def test_an_unknown_class_in_class_weights_is_refused_naming_it(tmp_path, capsys
     err = capsys.readouterr().err
     assert "class_weights" in err and "unknown class 'walkwy'" in err and "did you mean 'walkway'" in err, err
     assert not (tmp_path / "run").exists()
+
+
+# --- probe12b -----------------------------------------------------------------------------
+def test_the_raster_limit_message_names_what_raises_it_for_this_command(tmp_path, capsys, monkeypatch):
+    """eval has no --max-raster-mb: its message named it; now the environment variable only,
+    and both where the command has the flag (map render)."""
+    root = _hand_made(tmp_path / "ds")
+    monkeypatch.setenv("BEVCLASSIC_MAX_RASTER_MB", "0.5")
+    assert main(["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots"]) == 1
+    err = capsys.readouterr().err
+    assert "BEVCLASSIC_MAX_RASTER_MB" in err and "--max-raster-mb" not in err, err
+    assert main(["validate", str(root), "--shallow"]) == 1
+    err = capsys.readouterr().err
+    assert "BEVCLASSIC_MAX_RASTER_MB" in err and "--max-raster-mb" not in err, err
+    src = tmp_path / "sq.geojson"
+    src.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}}]}))
+    assert main(["map", "render", str(src), "--res", "0.01", "--out", str(tmp_path / "m.png")]) == 1
+    err = capsys.readouterr().err
+    assert "--max-raster-mb" in err and "BEVCLASSIC_MAX_RASTER_MB" in err, err
+
+
+def test_validate_json_prints_the_errors_as_json_and_exits_1(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    sample(1, window=[0, 0, 10, 10])(root)
+    assert main(["validate", str(root), "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] is False and report["samples"] == 2
+    (e,) = report["errors"]
+    assert f"{S}:2, key 'window'" in e and "not inside the map bounds" in e
+    # a folder that is no dataset at all: still one JSON report
+    assert main(["validate", str(tmp_path / "nope"), "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] is False and "dataset.json" in report["errors"][0]
+    # a valid dataset: valid true, no errors
+    sample(1, window=...)(root)
+    assert main(["validate", str(root), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] is True and report["errors"] == [] and report["warnings"] == []
+
+
+def test_a_true_pose_outside_its_window_is_a_validate_warning_naming_line_and_key(tmp_path, capsys):
+    """The format does not forbid it (only a window outside the map is an error), so it is a
+    warning: the dataset stays valid, but the user is told the sample can only score a miss."""
+    root = _hand_made(tmp_path / "ds")
+    sample(0, pose={"x": 1250.0, "y": 2100.0, "yaw": 0.0})(root)       # window x 1000..1200
+    sample(1, pose={"x": 900.0, "y": 2100.0, "yaw": 0.0})(root)        # no window: the map, x 1000..1300
+    assert main(["validate", str(root)]) == 0
+    cap = capsys.readouterr()
+    assert "format v1, valid" in cap.out
+    warns = [ln for ln in cap.err.splitlines() if ln.startswith("warning")]
+    assert len(warns) == 2, cap.err
+    assert f"{S}:1, key 'pose'" in warns[0] and "outside" in warns[0] and "1250" in warns[0]
+    assert f"{S}:2, key 'pose'" in warns[1] and "map" in warns[1]
+    assert main(["validate", str(root), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert len(report["warnings"]) == 2 and report["valid"] is True
+    sample(0, pose={"x": 1200.0, "y": 2200.0, "yaw": 0.0})(root)       # on the far corner: inside
+    sample(1, pose={"x": 1100.0, "y": 2100.0, "yaw": 0.0})(root)
+    assert main(["validate", str(root)]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_a_lock_of_another_host_is_not_said_to_be_gone(tmp_path):
+    import socket
+
+    from bevclassic._io import FolderLock
+
+    other = {"pid": 4242, "host": socket.gethostname() + "-elsewhere", "started": 0.0, "command": "x"}
+    (tmp_path / "run.lock").write_text(json.dumps(other))
+    with FolderLock(tmp_path) as lock:
+        text = lock.took_over_text
+    assert "pid 4242" in text and "gone" not in text and "cannot be checked from here" in text, text
+    (tmp_path / "run.lock").write_text(json.dumps(dict(other, host=socket.gethostname())))
+    with FolderLock(tmp_path) as lock:
+        assert "that process is gone" in lock.took_over_text

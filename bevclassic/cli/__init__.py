@@ -82,6 +82,17 @@ def _silence_stdout() -> None:
         pass
 
 
+def _with_flag_hint(e: BevError, args) -> str:
+    """The error's text; a raster-limit refusal also names ``--max-raster-mb`` on the commands
+    that have it (the library's message names only the environment variable, which works for all)."""
+    msg = str(e)
+    if "max_raster_mb" not in vars(args):
+        return msg
+    from ..raster import RAISE_LIMIT_HINT
+
+    return msg.replace(RAISE_LIMIT_HINT, f"{RAISE_LIMIT_HINT} or --max-raster-mb MiB")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
@@ -103,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         _silence_stdout()
         return 1
     except BevError as e:
-        print(f"bevclassic {args.command}: error: {e}", file=sys.stderr)
+        print(f"bevclassic {args.command}: error: {_with_flag_hint(e, args)}", file=sys.stderr)
         return 1
     except OSError as e:  # a file the command cannot read or write, named without a traceback
         where = f": {e.filename}" if e.filename else ""
