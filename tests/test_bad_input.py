@@ -910,7 +910,8 @@ def test_validate_json_prints_the_errors_as_json_and_exits_1(tmp_path, capsys):
     (e,) = report["errors"]
     assert f"{S}:2, key 'window'" in e and "not inside the map bounds" in e
     # a folder that is no dataset at all: still one JSON report
-    assert main(["validate", str(tmp_path / "nope"), "--json"]) == 1
+    (tmp_path / "nods").mkdir()
+    assert main(["validate", str(tmp_path / "nods"), "--json"]) == 1
     report = json.loads(capsys.readouterr().out)
     assert report["valid"] is False and "dataset.json" in report["errors"][0]
     # a valid dataset: valid true, no errors

@@ -10,7 +10,8 @@ def add_arguments(p):
                 "extensions) is described in docs/dataset-format.md of the bevclassic repository.")
     p.add_argument("dataset", help="dataset folder (with dataset.json and samples.jsonl)")
     p.add_argument("--shallow", action="store_true", help="do not open rasters and sensor files")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout: valid, errors, warnings and the summary "
+                        "(also when the dataset is invalid; the exit code is 1 then)")
     p.add_argument("--preset", default=None,
                    help="check the query sizes against this preset's retriever (default: fast)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -37,6 +38,10 @@ def run(args) -> int:
     _, errors, summary = validate_dataset(args.dataset, deep=not args.shallow,
                                           allow_outside=args.allow_outside_paths,
                                           query_resolutions_m=resolutions)
+    if args.json:  # one machine-readable report, valid or not (every error: the list is in memory anyway)
+        report = {"valid": not errors, "errors": errors, "warnings": summary.get("warnings", [])}
+        report.update((k, v) for k, v in summary.items() if k not in report)
+        print(json.dumps(report, indent=2))
     if errors:
         shown = errors if args.max_errors <= 0 else errors[:args.max_errors]
         for e in shown:
@@ -45,7 +50,6 @@ def run(args) -> int:
         print(f"{len(errors)} error(s) in {args.dataset}{more}", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps(summary, indent=2))
         return 0
     opt = summary["optional_fields"]
     n = summary["samples"]
