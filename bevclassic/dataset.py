@@ -674,9 +674,12 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     is opened and every raster's shape checked (each query's size also against
     ``query_resolutions_m``, the retriever's resolutions, see
     :func:`bevclassic.registry.query_resolutions`); errors are collected, not stopped at.
+    ``summary["warnings"]`` lists what the format allows but is likely a mistake (a true
+    pose outside the sample's search window), each naming file, line and key.
     An error of a map is reported once, with the number of samples that use the map.
     """
     errors: list[str] = []
+    warnings: list[str] = []
     try:
         ds = Dataset(root, allow_outside=allow_outside)
     except (DatasetError, InputError) as e:
@@ -701,7 +704,15 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 except (DatasetError, InputError) as e:
                     bad_maps[s.map] = [e, 1]
                     continue
-            ds.grid(s)  # the window inside the map, and cut into cells the header allows
+            grid = ds.grid(s)  # the window inside the map, and cut into cells the header allows
+            if s.pose is not None and not grid.contains((s.pose.x, s.pose.y)):
+                # the format does not forbid it (only a window outside its map is an error), so a
+                # warning: the localizer searches the window only, the sample can only score a miss
+                what = "window" if s.window is not None else "map's bounds (the sample has no window)"
+                warnings.append(str(DatasetError(
+                    f"the true position ({s.pose.x:g}, {s.pose.y:g}) lies outside the sample's {what} "
+                    f"{list(grid.window)}: the localizer searches only there, so this sample scores a miss",
+                    file=samples_path, line=s.line, key="pose")))
             if deep and s.query is not None:
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
@@ -721,7 +732,8 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
         errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
     summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
                "classes": list(ds.classes), "grid_cells": ds.header.grid_cells, "optional_fields": present,
-               "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)}}
+               "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)},
+               "warnings": warnings}
     return ds, errors, summary
 
 

@@ -42,6 +42,12 @@ def run(args) -> int:
         report = {"valid": not errors, "errors": errors, "warnings": summary.get("warnings", [])}
         report.update((k, v) for k, v in summary.items() if k not in report)
         print(json.dumps(report, indent=2))
+    warnings = summary.get("warnings", [])
+    for w in warnings if args.max_errors <= 0 else warnings[:args.max_errors]:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.max_errors > 0 and len(warnings) > args.max_errors:
+        print(f"{len(warnings)} warning(s) ({len(warnings) - args.max_errors} more not shown; --max-errors 0 "
+              f"shows all)", file=sys.stderr)
     if errors:
         shown = errors if args.max_errors <= 0 else errors[:args.max_errors]
         for e in shown:
@@ -53,7 +59,8 @@ def run(args) -> int:
         return 0
     opt = summary["optional_fields"]
     n = summary["samples"]
-    print(f"dataset   {summary['root']}  (format v1, valid)")
+    noted = f", {len(warnings)} warning(s) above" if warnings else ""
+    print(f"dataset   {summary['root']}  (format v1, valid{noted})")
     print(f"samples   {n}")
     print(f"maps      {summary['maps']}")
     print(f"classes   {', '.join(summary['classes'])}")
