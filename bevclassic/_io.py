@@ -174,7 +174,8 @@ class FolderLock:
     The lock file records the holder (pid, host, start time, command). The kernel drops a
     flock when its process dies, however it dies, so a lock file whose lock can be taken
     belongs to a process that is gone: it is taken over and :attr:`took_over` says whose
-    it was. The file is emptied, not deleted, on release (deleting would let two late
+    it was (of a process on another host only that its lock was free: whether flock reaches
+    across hosts depends on the file system). The file is emptied, not deleted, on release (deleting would let two late
     arrivals lock two different files).
 
     Use as a context manager or call :meth:`release`. Raises :class:`FolderLockedError`
@@ -221,6 +222,12 @@ class FolderLock:
         """One line about the stale lock taken over, or None."""
         if self.took_over is None:
             return None
+        host = self.took_over.get("host")
+        if host is not None and host != socket.gethostname():
+            # flock across hosts works only where the file system shares locks (NFSv4 does, some
+            # others do not): a free lock proves nothing about a process on another machine
+            return (f"took over the lock of {_describe(self.took_over)}: it was free, but a process on "
+                    f"another host cannot be checked from here; if that run is still going, stop one of them")
         return f"took over the stale lock of {_describe(self.took_over)} (that process is gone)"
 
     def release(self) -> None:
