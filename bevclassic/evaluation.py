@@ -352,7 +352,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         e.g. by :func:`bevclassic.presets.resolve`); None = the CLI's default preset.
     label : preset name recorded in config.json and the report (default: the default
         preset's name without ``config``, else "custom").
-    workers : processes; 1 runs in this process.
+    workers : processes; 1 runs in this process. At most the CPUs available (more are
+        capped, with a note).
     limit : only the first ``limit`` samples of samples.jsonl.
     plots : write the PNG plots (needs matplotlib).
     on_result : called with each new prediction as it is written (progress bars).
@@ -381,6 +382,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
     if limit is not None and limit < 0:
         raise ConfigError(f"limit must be >= 0, got {limit}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
     out = Path(out)
     ds = Dataset(dataset_dir, allow_outside=allow_outside_paths)
     samples = ds.samples[:limit] if limit is not None else list(ds.samples)
@@ -399,6 +402,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     with FolderLock(out) as lock:
         if lock.took_over_text:
             tell(lock.took_over_text)
+        cpus = available_cpus()
+        if workers > cpus and scheduler is None:
+            # localizing is CPU-bound: more processes than CPUs gain nothing, and each costs an
+            # interpreter with its map (~150 MB); 10**6 would start one per chunk
+            tell(f"workers {workers}: using {cpus}, the CPUs available to this process")
+            workers = cpus
         for tmp in out.glob(".*.tmp"):  # a rewrite killed before its replace; we are the only writer
             tmp.unlink()
         from . import __version__
@@ -466,6 +475,14 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
              f"localized with fewer (at most {max(fewer)}): their history is shorter")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
                    segmenters=segmenters, notes=tuple(notes))
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, e.g. a batch job's share), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def chunk_ids(ids: list[str], workers: int) -> list[list[str]]:

@@ -956,3 +956,40 @@ def test_a_lock_of_another_host_is_not_said_to_be_gone(tmp_path):
     (tmp_path / "run.lock").write_text(json.dumps(dict(other, host=socket.gethostname())))
     with FolderLock(tmp_path) as lock:
         assert "that process is gone" in lock.took_over_text
+
+
+def test_workers_beyond_the_cpus_are_capped_with_a_note_and_below_one_refused(tmp_path, capsys, monkeypatch):
+    """--workers 1000000 would start one process per chunk (hundreds of ~150 MB interpreters
+    on a big dataset, for CPUs that are not there): capped at the CPUs available, and said.
+    The library refused workers < 1 only in the CLI: evaluate(workers=0) ran in-process."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    from bevclassic import evaluation
+    from bevclassic.errors import ConfigError
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=40, seed=2)
+    seen = []
+
+    def pool(root, cfg, ids, workers, writer, on_result, allow_outside=False):  # in-process, counted
+        seen.append(workers)
+        evaluation._init_state(root, cfg, allow_outside)
+        try:
+            for sid in ids:
+                writer.write(evaluation._localize_one(sid))
+        finally:
+            evaluation._STATE.clear()
+
+    monkeypatch.setattr(evaluation, "_run_pool", pool)
+    cpus = evaluation.available_cpus()
+    assert main(["eval", str(root), "--out", str(tmp_path / "r"), "--quiet", "--no-plots",
+                 "--workers", "1000000", *PLANTED_SET]) == 0
+    err = capsys.readouterr().err
+    assert seen == ([cpus] if cpus > 1 else []) and f"workers 1000000: using {cpus}, the CPUs available" in err, (seen, err)
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["timing"]["last_call"]["workers"] == cpus
+    for bad in (0, -3):
+        with pytest.raises(ConfigError, match="workers must be >= 1"):
+            evaluation.evaluate(root, tmp_path / f"r{bad}", {"retriever": {"name": "test-planted"}}, workers=bad)
+        assert not (tmp_path / f"r{bad}").exists()
