@@ -23,13 +23,18 @@ imported only when ``--scheduler`` is given.
 from __future__ import annotations
 
 import json
+import re
 import threading
 import uuid
 from typing import Callable, Sequence
 
-from .errors import BevError, MissingExtraError
+from .errors import BevError, ConfigError, MissingExtraError
 
-__all__ = ["run_on_dask", "localize_chunk_task", "require_distributed"]
+__all__ = ["run_on_dask", "localize_chunk_task", "require_distributed", "check_scheduler_address"]
+
+#: the schemes a Dask scheduler listens on (distributed.comm's backends that cross processes)
+SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
+_ADDRESS = re.compile(r"^(?:(?P<scheme>[^:/]*)://)?(?P<host>\[[0-9A-Fa-f:.%]+\]|[A-Za-z0-9_.-]+):(?P<port>[0-9]+)$")
 
 #: (thread, dataset folder, config JSON) -> {"dataset", "localizer"} on a worker
 _CACHE: dict[tuple, dict] = {}
@@ -43,6 +48,22 @@ def require_distributed():
         raise MissingExtraError(f"--scheduler needs Dask's distributed scheduler, which could not be "
                                 f"imported ({exc}); install it with: pip install 'bevclassic[dist]'") from exc
     return distributed
+
+
+def check_scheduler_address(address: str) -> str:
+    """``address`` if it reads as a scheduler address (``[scheme://]HOST:PORT``), else a
+    :class:`~bevclassic.errors.ConfigError` saying what is wrong. Checked before any work:
+    distributed itself waits 60 s on a malformed one, then raises from its event loop."""
+    m = _ADDRESS.match(address) if isinstance(address, str) else None
+    form = "expected tcp://HOST:PORT (or tls://, ws://, wss://, ucx://), e.g. tcp://head:8786"
+    if m is None:
+        raise ConfigError(f"--scheduler {address!r} is not a Dask scheduler address: {form}")
+    scheme, port = m.group("scheme"), int(m.group("port"))
+    if scheme is not None and scheme not in SCHEMES:
+        raise ConfigError(f"--scheduler {address!r}: {scheme!r} is not a scheme Dask speaks; {form}")
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"--scheduler {address!r}: port {port} is not in 1..65535")
+    return address
 
 
 def _state(root: str, cfg_json: str, allow_outside: bool = False) -> dict:
@@ -85,12 +106,13 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
                 connect_timeout_s: float = 30.0) -> None:
     """Localize ``ids`` on the cluster at ``address``, writing each prediction with
     ``writer`` (a :class:`~bevclassic.dataset.PredictionWriter`) as its task finishes."""
+    check_scheduler_address(address)
     distributed = require_distributed()
     from .evaluation import chunk_ids
 
     try:
         client = distributed.Client(address, timeout=f"{connect_timeout_s}s", set_as_default=False)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError) as exc:  # ValueError: an address distributed cannot parse
         raise BevError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
     futures = []
     try:

@@ -368,9 +368,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     from .localizer import Localizer, LocalizerConfig
 
     note = on_note or (lambda text: None)
-    if scheduler is not None:  # a missing extra is said before any work
-        from .dist import require_distributed
+    if scheduler is not None:  # a malformed address or a missing extra is said before any work
+        from .dist import check_scheduler_address, require_distributed
 
+        check_scheduler_address(scheduler)
         require_distributed()
     if config is None:
         from .presets import resolve

@@ -993,3 +993,30 @@ def test_workers_beyond_the_cpus_are_capped_with_a_note_and_below_one_refused(tm
         with pytest.raises(ConfigError, match="workers must be >= 1"):
             evaluation.evaluate(root, tmp_path / f"r{bad}", {"retriever": {"name": "test-planted"}}, workers=bad)
         assert not (tmp_path / f"r{bad}").exists()
+
+
+@pytest.mark.parametrize("address,fragment", [
+    ("nope", "expected tcp://HOST:PORT"), ("", "expected tcp://HOST:PORT"), ("tcp://", "expected tcp://HOST:PORT"),
+    ("http://127.0.0.1:8786", "'http' is not a scheme Dask speaks"), ("tcp://[::1", "expected tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:99999", "port 99999 is not in 1..65535"), ("tcp://127.0.0.1:0", "port 0 is not in 1..65535"),
+])
+def test_a_malformed_scheduler_address_is_one_line_at_once(tmp_path, capsys, address, fragment):
+    """These waited 60 s, then a TimeoutError traceback from inside distributed (99999: a 30 s
+    connect timeout): refused before any work, naming the option."""
+    import time
+
+    root = _hand_made(tmp_path / "ds")
+    t0 = time.perf_counter()
+    assert main(["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots",
+                 "--scheduler", address]) == 2
+    err = capsys.readouterr().err
+    assert time.perf_counter() - t0 < 10 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "--scheduler" in err and repr(address) in err and fragment in err, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_well_formed_scheduler_addresses_pass_the_check():
+    from bevclassic.dist import check_scheduler_address
+
+    for a in ("tcp://head:8786", "127.0.0.1:8786", "tls://10.0.0.1:8786", "tcp://[::1]:8786", "ws://h-1.x:80"):
+        assert check_scheduler_address(a) == a

@@ -61,6 +61,10 @@ def run(args) -> int:
         print("bevclassic eval: error: --limit must be >= 0", file=sys.stderr)
         return 2
     try:
+        if args.scheduler is not None:
+            from ..dist import check_scheduler_address
+
+            check_scheduler_address(args.scheduler)
         label, config = resolve(args.preset, parse_overrides(args.overrides))
     except ConfigError as e:
         print(f"bevclassic eval: error: {e}", file=sys.stderr)
