@@ -110,10 +110,36 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
     distributed = require_distributed()
     from .evaluation import chunk_ids
 
+    why = None
+    built: list = []
+
+    class _Client(distributed.Client):  # keeps a handle on a client whose start fails (see below)
+        def start(self, **kwargs):
+            built.append(self)
+            return super().start(**kwargs)
+
     try:
-        client = distributed.Client(address, timeout=f"{connect_timeout_s}s", set_as_default=False)
+        client = _Client(address, timeout=f"{connect_timeout_s}s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:  # ValueError: an address distributed cannot parse
-        raise BevError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+        why = f"cannot reach the Dask scheduler at {address}: {exc}"
+    except Exception as exc:  # noqa: BLE001 - e.g. a server that is no scheduler: its reply read as a
+        # frame length gave a MemoryError of 3 EiB
+        why = (f"cannot talk to a Dask scheduler at {address}: its answer is not Dask's "
+               f"({type(exc).__name__}: {str(exc)[:200]}); is that the scheduler's address and port?")
+    if why is not None:
+        # a client whose handshake failed hangs 2 x timeout in close() (from __del__ at exit, with
+        # a traceback): close it briefly now, then mark it closed so that __del__ does nothing
+        for c in built:
+            try:
+                c.close(timeout=2)
+            except Exception:  # noqa: BLE001 - best effort; what matters is the message below
+                pass
+            c.status = "closed"
+            try:
+                c._loop_runner.stop()
+            except Exception:  # noqa: BLE001
+                pass
+        raise BevError(why)
     futures = []
     try:
         try:

@@ -1020,3 +1020,40 @@ def test_well_formed_scheduler_addresses_pass_the_check():
 
     for a in ("tcp://head:8786", "127.0.0.1:8786", "tls://10.0.0.1:8786", "tcp://[::1]:8786", "ws://h-1.x:80"):
         assert check_scheduler_address(a) == a
+
+
+def test_an_address_that_is_no_dask_scheduler_is_one_line_and_no_hang(tmp_path, capsys):
+    """A port that answers, but not as Dask: distributed read the reply as a frame length (a
+    MemoryError of 3 EiB) and the traceback escaped; its half-built client then hung 60 s in
+    __del__ at exit with a second traceback. Now one line, at once, the client closed."""
+    import gc
+    import socket
+    import threading
+    import time
+
+    pytest.importorskip("distributed")
+    root = _hand_made(tmp_path / "ds")
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(5)
+
+    def answer():
+        while True:
+            try:
+                c, _ = srv.accept()
+                c.sendall(b"HTTP/1.0 200 OK\r\n\r\nhello")
+                c.close()
+            except OSError:
+                return
+
+    threading.Thread(target=answer, daemon=True).start()
+    t0 = time.perf_counter()
+    try:
+        assert main(["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots",
+                     "--scheduler", f"tcp://127.0.0.1:{srv.getsockname()[1]}"]) == 1
+        gc.collect()  # a half-built client's __del__ would hang here
+    finally:
+        srv.close()
+    err = capsys.readouterr().err
+    assert time.perf_counter() - t0 < 15 and len(err.strip().splitlines()) == 1, err
+    assert "its answer is not Dask's" in err and "Traceback" not in err, err
