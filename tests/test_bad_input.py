@@ -1057,3 +1057,20 @@ def test_an_address_that_is_no_dask_scheduler_is_one_line_and_no_hang(tmp_path, 
     err = capsys.readouterr().err
     assert time.perf_counter() - t0 < 15 and len(err.strip().splitlines()) == 1, err
     assert "its answer is not Dask's" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("part,name", [("data", "precious.csv"), ("eval", "notes.txt"), ("localize", "mine.png")])
+@pytest.mark.parametrize("fresh", [False, True])
+def test_demo_never_deletes_a_data_eval_or_localize_folder_it_did_not_write(tmp_path, capsys, part, name, fresh):
+    """`demo --out PROJECT` where PROJECT holds only data/ (the user's dataset): the demo took
+    data/ for its own cache, found no synth.json and deleted it with its files (eval/ and
+    localize/ likewise, --fresh or not). Now refused before anything is touched."""
+    out = tmp_path / "project"
+    (out / part).mkdir(parents=True)
+    (out / part / name).write_text("years of work")
+    argv = ["demo", "--out", str(out), "--samples", "2", "--workers", "1", "-q"] + (["--fresh"] if fresh else [])
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert str(out / part) in err and name in err and "Traceback" not in err, err
+    assert (out / part / name).read_text() == "years of work"
+    assert sorted(p.name for p in out.iterdir()) == [part]

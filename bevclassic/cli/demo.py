@@ -64,6 +64,19 @@ def run(args) -> int:
         print(f"bevclassic demo: error: {out} holds files the demo did not write ({', '.join(strangers[:5])}"
               f"{' ...' if len(strangers) > 5 else ''}); pick an empty or new --out", file=sys.stderr)
         return 2
+    # its own parts only: a data/ without synth.json, an eval/ that is no run folder, a localize/
+    # without bundle.json are someone's (a project's dataset), never deleted nor written into
+    from .._io import check_own_folder
+    from ..errors import InputError
+    from ..evaluation import check_run_folder
+
+    try:
+        check_own_folder(out / "data", "synth.json", "synthetic dataset the demo wrote")
+        check_run_folder(out / "eval")
+        check_own_folder(out / "localize", "bundle.json", "localize bundle the demo wrote")
+    except InputError as e:
+        print(f"bevclassic demo: error: {e} (or another --out)", file=sys.stderr)
+        return 2
     if args.fresh:
         for p in mine:
             if p.is_dir():
