@@ -1074,3 +1074,28 @@ def test_demo_never_deletes_a_data_eval_or_localize_folder_it_did_not_write(tmp_
     assert str(out / part) in err and name in err and "Traceback" not in err, err
     assert (out / part / name).read_text() == "years of work"
     assert sorted(p.name for p in out.iterdir()) == [part]
+
+
+def test_eval_compare_says_when_the_runs_are_of_different_datasets_or_samples(tmp_path, capsys):
+    """Runs of two datasets (or of --limit 2 and all of one) were set side by side in one table,
+    no word: their rows are not a paired comparison. Now a note on stderr and in --out."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    make_planted_dataset(a, n=3, seed=2)
+    make_planted_dataset(b, n=3, seed=3)
+    runs = {"ra": (a, []), "rb": (b, []), "ra2": (a, ["--limit", "2"]), "ra_again": (a, [])}
+    for name, (ds, extra) in runs.items():
+        assert main(["eval", str(ds), "--out", str(tmp_path / name), "-q", "--no-plots", *PLANTED_SET, *extra]) == 0
+    capsys.readouterr()
+    assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "ra_again")]) == 0
+    assert "note" not in capsys.readouterr().err                      # same dataset, same samples
+    md = tmp_path / "t.md"
+    assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "rb"), "--out", str(md)]) == 0
+    err = capsys.readouterr().err
+    assert "different datasets" in err and str(a) in err and str(b) in err, err
+    assert "different datasets" in md.read_text()
+    assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "ra2")]) == 0
+    err = capsys.readouterr().err
+    assert "different samples" in err and "ra2" in err and "limit 2" in err, err

@@ -13,7 +13,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..report import compare_table, load_run
+    from ..report import compare_notes, compare_table, load_run
 
     names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
     if len(names) != len(args.runs):
@@ -24,8 +24,12 @@ def run(args) -> int:
         metrics, record = load_run(folder)
         rows.append((name, metrics, record))
     table = compare_table(rows, split=args.split)
+    notes = compare_notes(rows)
+    for text in notes:
+        print(f"bevclassic eval-compare: note: {text}", file=sys.stderr)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(f"Split: {args.split}\n\n" + table, encoding="utf-8")
+        Path(args.out).write_text(f"Split: {args.split}\n\n" + "".join(f"Note: {t}\n\n" for t in notes) + table,
+                                  encoding="utf-8")
     print(table, end="")
     return 0
