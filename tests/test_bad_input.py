@@ -1099,3 +1099,64 @@ def test_eval_compare_says_when_the_runs_are_of_different_datasets_or_samples(tm
     assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "ra2")]) == 0
     err = capsys.readouterr().err
     assert "different samples" in err and "ra2" in err and "limit 2" in err, err
+
+
+def _calib(tmp_path, mutate):
+    """A nuScenes calib_pose.json (the layout nuscenes_rig reads) with one field broken."""
+    def eye4():
+        return np.eye(4).tolist()
+
+    cams = {n: {"file": f"{n}.jpg", "width": 1600, "height": 900, "cam2img": [[1266, 0, 816], [0, 1266, 491], [0, 0, 1]],
+                "cam2ego": [[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]], "lidar2cam": eye4()}
+            for n in ("CAM_FRONT",)}
+    d = {"ego2global": eye4(), "lidar": {"file": "l.bin", "lidar2ego": eye4()}, "cameras": cams}
+    mutate(d)
+    p = tmp_path / "calib_pose.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+def _set(path, value):
+    def go(d):
+        *head, last = path
+        for k in head:
+            d = d[k]
+        if value is ...:
+            del d[last]
+        else:
+            d[last] = value
+    return go
+
+
+@pytest.mark.parametrize("mutate,key", [
+    (_set(["cameras", "CAM_FRONT", "cam2img", 0, 0], float("nan")), "cameras.CAM_FRONT.cam2img"),  # ValueError tb
+    (_set(["cameras", "CAM_FRONT", "cam2ego"], [[1, 2], [3, 4]]), "cameras.CAM_FRONT.cam2ego"),
+    (_set(["cameras", "CAM_FRONT", "cam2ego"], (2 * np.eye(4)).tolist()), "cameras.CAM_FRONT"),  # no rotation
+    (_set(["cameras", "CAM_FRONT", "cam2img"], "K"), "cameras.CAM_FRONT.cam2img"),
+    (_set(["cameras", "CAM_FRONT", "width"], "wide"), "cameras.CAM_FRONT.width"),
+    (_set(["cameras", "CAM_FRONT", "file"], ...), "cameras.CAM_FRONT.file"),          # KeyError traceback
+    (_set(["cameras", "CAM_FRONT", "lidar2cam"], ...), "cameras.CAM_FRONT.lidar2cam"),
+    (_set(["cameras", "CAM_FRONT", "lidar2cam", 1, 1], float("nan")), "cameras.CAM_FRONT.lidar2cam"),  # taken
+    (_set(["lidar", "lidar2ego"], ...), "lidar.lidar2ego"),
+    (_set(["ego2global", 0, 3], float("nan")), "ego2global"),                             # taken silently
+    (_set(["cameras"], []), "cameras"),                                                   # AttributeError
+    (_set(["lidar"], None), "lidar"),
+], ids=["K NaN", "T 2x2", "T scaled", "K a string", "width a string", "no file", "no lidar2cam", "lidar2cam NaN",
+        "no lidar2ego", "ego2global NaN", "cameras a list", "lidar null"])
+def test_a_camera_calibration_file_names_the_field_it_cannot_use(tmp_path, mutate, key):
+    from bevclassic.camera.rig import nuscenes_rig
+
+    p = _calib(tmp_path, mutate)
+    with pytest.raises(InputError) as e:
+        nuscenes_rig(p, names=("CAM_FRONT",))
+    assert e.value.file == str(p) and e.value.key == key, str(e.value)
+
+
+def test_a_calibration_file_that_is_no_object_is_named(tmp_path):
+    from bevclassic.camera.rig import nuscenes_rig
+
+    p = tmp_path / "calib_pose.json"
+    p.write_text("[1, 2]")
+    with pytest.raises(InputError, match="must be a JSON object"):
+        nuscenes_rig(p, names=("CAM_FRONT",))
+    assert nuscenes_rig(_calib(tmp_path, lambda d: None), names=("CAM_FRONT",))["cameras"]["CAM_FRONT"].K[0, 0] == 1266

@@ -195,22 +195,67 @@ def nuscenes_rig(calib_path: str | Path, *, names: Sequence[str] = NUSCENES_CAME
     dict with ``cameras`` (name -> Camera), ``files`` (name -> image path),
     ``lidar2cam`` (name -> (4, 4)), ``lidar2ego`` (4, 4), ``ego2global`` (4, 4),
     ``lidar_file`` (path).
+
+    Raises
+    ------
+    InputError
+        Naming the file and the dotted key of a missing, non-numeric or non-finite field.
     """
     path = Path(calib_path)
     d = load_json(path, what="calibration file")
+
+    def obj(v, key):
+        if not isinstance(v, Mapping):
+            raise InputError(f"must be a JSON object, got {type(v).__name__}", file=path, key=key)
+        return v
+
+    def field(m, k, key):
+        if k not in m:
+            raise InputError("missing required key", file=path, key=f"{key}.{k}" if key else k)
+        return m[k]
+
+    def matrix(m, k, key, n):  # n x n finite numbers (booleans and numeric strings are not numbers)
+        v, where = field(m, k, key), f"{key}.{k}" if key else k
+        try:
+            a = np.asarray(v)
+            ok = a.dtype.kind in "iuf" and a.ndim == 2 and a.shape[0] >= n and a.shape[1] >= n
+        except ValueError:  # ragged
+            ok = False
+        if not ok or not np.all(np.isfinite(a.astype(float)[:n, :n])):
+            raise InputError(f"must be a finite {n}x{n} matrix of numbers", file=path, key=where)
+        return a.astype(float)[:n, :n]
+
+    def size(m, k, key):
+        v = field(m, k, key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0 or v != int(v):
+            raise InputError(f"must be a positive whole number of pixels, got {v!r}", file=path, key=f"{key}.{k}")
+        return int(v)
+
+    obj(d, None)
+    all_cams = obj(field(d, "cameras", None), "cameras")
+    lidar = obj(field(d, "lidar", None), "lidar")
     cams, files, l2c = {}, {}, {}
     for name in names:
-        c = d.get("cameras", {}).get(name)
-        if c is None:
-            raise InputError("camera missing", file=path, key=f"cameras.{name}")
+        key = f"cameras.{name}"
+        if name not in all_cams:
+            raise InputError("camera missing", file=path, key=key)
+        c = obj(all_cams[name], key)
+        K = matrix(c, "cam2img", key, 3)
+        T = matrix(c, "cam2ego", key, 4)
+        wh = (size(c, "width", key), size(c, "height", key))
+        image = field(c, "file", key)
+        if not isinstance(image, str) or not image:
+            raise InputError(f"must be a file name, got {image!r}", file=path, key=f"{key}.file")
+        l2c[name] = matrix(c, "lidar2cam", key, 4)
         try:
-            cams[name] = Camera(name, np.asarray(c["cam2img"], float)[:3, :3], np.asarray(c["cam2ego"], float),
-                                (int(c["width"]), int(c["height"])))
-        except KeyError as e:
-            raise InputError("missing required key", file=path, key=f"cameras.{name}.{e.args[0]}") from None
-        files[name] = path.parent / c["file"]
-        l2c[name] = np.asarray(c["lidar2cam"], float)
+            cams[name] = Camera(name, K, T, wh)
+        except ValueError as e:  # focal lengths, a rotation that is none
+            raise InputError(str(e), file=path, key=key) from None
+        files[name] = path.parent / image
+    lidar_file = field(lidar, "file", "lidar")
+    if not isinstance(lidar_file, str) or not lidar_file:
+        raise InputError(f"must be a file name, got {lidar_file!r}", file=path, key="lidar.file")
     return {"cameras": cams, "files": files, "lidar2cam": l2c,
-            "lidar2ego": np.asarray(d["lidar"]["lidar2ego"], float),
-            "ego2global": np.asarray(d["ego2global"], float),
-            "lidar_file": path.parent / d["lidar"]["file"]}
+            "lidar2ego": matrix(lidar, "lidar2ego", "lidar", 4),
+            "ego2global": matrix(d, "ego2global", None, 4),
+            "lidar_file": path.parent / lidar_file}
