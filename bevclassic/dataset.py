@@ -64,7 +64,11 @@ def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:
 
 def _matrix(v, n, *, file, line, key) -> np.ndarray:
     try:
-        m = np.asarray(v, dtype=float)
+        raw = np.asarray(v)
+        # JSON numbers only: numeric strings ("1266") and booleans would convert silently
+        if raw.dtype.kind not in "iuf":
+            raise TypeError
+        m = raw.astype(float)
     except (TypeError, ValueError):
         raise DatasetError(f"must be a {n}x{n} matrix of numbers", file=file, line=line, key=key) from None
     if m.shape != (n, n) or not np.all(np.isfinite(m)):

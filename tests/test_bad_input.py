@@ -142,6 +142,13 @@ PROBES = [
      [f"{S}:1", "key 'sensors.cameras[0].image'", "absolute"]),
     ("camera image not a string", lidar_sample(cameras=[dict(CAM, image=7)]), "validate", 1,
      [f"{S}:1", "key 'sensors.cameras[0].image'", "path string"]),
+    # probe12b: numeric strings and booleans were converted to numbers silently
+    ("camera K strings", lidar_sample(cameras=[dict(CAM, K=[["1266", "0", "816"], ["0", "1266", "491"], ["0", "0", "1"]])]),
+     "validate", 1, [f"{S}:1", "key 'sensors.cameras[0].K'", "numbers"]),
+    ("camera T booleans", lidar_sample(cameras=[dict(CAM, T_ego_cam=np.eye(4, dtype=bool).tolist())]), "validate", 1,
+     [f"{S}:1", "key 'sensors.cameras[0].T_ego_cam'", "numbers"]),
+    ("T_ego_lidar strings", lidar_sample(T_ego_lidar=np.eye(4).astype(str).tolist()), "validate", 1,
+     [f"{S}:1", "key 'sensors.T_ego_lidar'", "numbers"]),
     ("lidar_history not objects", lidar_sample(lidar_history=["sensors/a.bin"]), "validate", 1,
      [f"{S}:1", "key 'sensors.lidar_history[0]'"]),
     ("lidar_history ..", lidar_sample(lidar_history=[{"lidar": "../../b.bin", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
