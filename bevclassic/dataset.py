@@ -263,6 +263,14 @@ def _check_sensors(s, *, file, line):
         k = f"sensors.lidar_history[{j}]"
         if not isinstance(rec, Mapping) or not isinstance(rec.get("lidar"), str) or not rec["lidar"]:
             raise DatasetError("must be an object with a 'lidar' path string", file=file, line=line, key=k)
+        # checked here as for the current sweep: validate said "valid" and eval failed each sample
+        if rec.get("lidar_format") is not None and rec["lidar_format"] not in LIDAR_FORMATS:
+            raise DatasetError(f"must be one of {list(LIDAR_FORMATS)}, got {rec['lidar_format']!r}", file=file,
+                               line=line, key=f"{k}.lidar_format")
+        if "T_ego_lidar" in rec:
+            _matrix(rec["T_ego_lidar"], 4, file=file, line=line, key=f"{k}.T_ego_lidar")
+        if "rel_pose" in rec:  # absent: placed by ICP; null is refused by the segmenter, so here too
+            Pose2D.from_dict(rec["rel_pose"], key=f"{k}.rel_pose", file=file, line=line)
     cams = s.get("cameras", [])
     if not isinstance(cams, list):
         raise DatasetError("must be a list", file=file, line=line, key="sensors.cameras")
