@@ -1175,3 +1175,19 @@ def test_a_calibration_file_that_is_no_object_is_named(tmp_path):
     with pytest.raises(InputError, match="must be a JSON object"):
         nuscenes_rig(p, names=("CAM_FRONT",))
     assert nuscenes_rig(_calib(tmp_path, lambda d: None), names=("CAM_FRONT",))["cameras"]["CAM_FRONT"].K[0, 0] == 1266
+
+
+def test_map_render_says_when_the_window_was_grown_to_whole_pixels(tmp_path, capsys):
+    """--window 0 0 100 0.1 at 0.5 m rendered [0, 0, 100, 0.5] (0 0 0.4 0.4: one pixel) with only the new
+    bounds printed; now a note says the window was grown and from what."""
+    src = tmp_path / "sq.geojson"
+    src.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}}]}))
+    assert main(["map", "render", str(src), "--window", "0", "0", "100", "0.1", "--out", str(tmp_path / "m.png"),
+                 "--no-preview"]) == 0
+    out = capsys.readouterr().out
+    assert "grown outward to whole 0.5 m pixels" in out and "[0, 0, 100, 0.1]" in out, out
+    assert main(["map", "render", str(src), "--window", "0", "0", "50", "50", "--out", str(tmp_path / "n.png"),
+                 "--no-preview"]) == 0
+    assert "grown" not in capsys.readouterr().out

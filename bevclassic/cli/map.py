@@ -93,6 +93,9 @@ def run(args) -> int:
     if inside < 0.999 * (x1 - x0) * (y1 - y0):
         print(f"note: {100 * (1 - inside / ((x1 - x0) * (y1 - y0))):.0f} % of the window lies outside the "
               f"map's extent [{mx0:.1f}, {my0:.1f}, {mx1:.1f}, {my1:.1f}] (drawn empty)")
+    if args.window is not None and any(abs(a - b) > 1e-6 * max(1.0, abs(a)) for a, b in zip(frame.bounds, args.window)):
+        print(f"note: --window [{', '.join(f'{v:g}' for v in args.window)}] grown outward to whole "
+              f"{frame.resolution:g} m pixels: [{', '.join(f'{v:g}' for v in frame.bounds)}]")
     empty = [c for c in vmap.classes_present() if not raster.layer(c).any()]
     if empty:
         print(f"note: {', '.join(empty)} present in the map but not inside this window")
