@@ -142,6 +142,21 @@ PROBES = [
      [f"{S}:1", "key 'sensors.cameras[0].image'", "absolute"]),
     ("camera image not a string", lidar_sample(cameras=[dict(CAM, image=7)]), "validate", 1,
      [f"{S}:1", "key 'sensors.cameras[0].image'", "path string"]),
+    # probe12b: numeric strings and booleans were converted to numbers silently
+    ("camera K strings", lidar_sample(cameras=[dict(CAM, K=[["1266", "0", "816"], ["0", "1266", "491"], ["0", "0", "1"]])]),
+     "validate", 1, [f"{S}:1", "key 'sensors.cameras[0].K'", "numbers"]),
+    ("camera T booleans", lidar_sample(cameras=[dict(CAM, T_ego_cam=np.eye(4, dtype=bool).tolist())]), "validate", 1,
+     [f"{S}:1", "key 'sensors.cameras[0].T_ego_cam'", "numbers"]),
+    ("T_ego_lidar strings", lidar_sample(T_ego_lidar=np.eye(4).astype(str).tolist()), "validate", 1,
+     [f"{S}:1", "key 'sensors.T_ego_lidar'", "numbers"]),
+    ("lidar_history T NaN", lidar_sample(lidar_history=[{"lidar": "sensors/a.bin", "lidar_format": "kitti_bin",
+                                                         "T_ego_lidar": [[float("nan")] * 4] * 4}]),
+     "validate", 1, [f"{S}:1", "key 'sensors.lidar_history[0].T_ego_lidar'", "4x4"]),
+    ("lidar_history rel_pose string", lidar_sample(lidar_history=[{"lidar": "sensors/a.bin", "lidar_format": "kitti_bin",
+                                                                   "rel_pose": "behind"}]),
+     "validate", 1, [f"{S}:1", "key 'sensors.lidar_history[0].rel_pose'"]),
+    ("lidar_history format", lidar_sample(lidar_history=[{"lidar": "sensors/a.bin", "lidar_format": "lasfile"}]),
+     "validate", 1, [f"{S}:1", "key 'sensors.lidar_history[0].lidar_format'"]),
     ("lidar_history not objects", lidar_sample(lidar_history=["sensors/a.bin"]), "validate", 1,
      [f"{S}:1", "key 'sensors.lidar_history[0]'"]),
     ("lidar_history ..", lidar_sample(lidar_history=[{"lidar": "../../b.bin", "rel_pose": {"x": 0, "y": 0, "yaw": 0}}]),
@@ -878,3 +893,301 @@ def test_an_unknown_class_in_class_weights_is_refused_naming_it(tmp_path, capsys
     err = capsys.readouterr().err
     assert "class_weights" in err and "unknown class 'walkwy'" in err and "did you mean 'walkway'" in err, err
     assert not (tmp_path / "run").exists()
+
+
+# --- probe12b -----------------------------------------------------------------------------
+def test_the_raster_limit_message_names_what_raises_it_for_this_command(tmp_path, capsys, monkeypatch):
+    """eval has no --max-raster-mb: its message named it; now the environment variable only,
+    and both where the command has the flag (map render)."""
+    root = _hand_made(tmp_path / "ds")
+    monkeypatch.setenv("BEVCLASSIC_MAX_RASTER_MB", "0.5")
+    assert main(["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots"]) == 1
+    err = capsys.readouterr().err
+    assert "BEVCLASSIC_MAX_RASTER_MB" in err and "--max-raster-mb" not in err, err
+    assert main(["validate", str(root), "--shallow"]) == 1
+    err = capsys.readouterr().err
+    assert "BEVCLASSIC_MAX_RASTER_MB" in err and "--max-raster-mb" not in err, err
+    src = tmp_path / "sq.geojson"
+    src.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}}]}))
+    assert main(["map", "render", str(src), "--res", "0.01", "--out", str(tmp_path / "m.png")]) == 1
+    err = capsys.readouterr().err
+    assert "--max-raster-mb" in err and "BEVCLASSIC_MAX_RASTER_MB" in err, err
+
+
+def test_validate_json_prints_the_errors_as_json_and_exits_1(tmp_path, capsys):
+    root = _hand_made(tmp_path / "ds")
+    sample(1, window=[0, 0, 10, 10])(root)
+    assert main(["validate", str(root), "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] is False and report["samples"] == 2
+    (e,) = report["errors"]
+    assert f"{S}:2, key 'window'" in e and "not inside the map bounds" in e
+    # a folder that is no dataset at all: still one JSON report
+    (tmp_path / "nods").mkdir()
+    assert main(["validate", str(tmp_path / "nods"), "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] is False and "dataset.json" in report["errors"][0]
+    # a valid dataset: valid true, no errors
+    sample(1, window=...)(root)
+    assert main(["validate", str(root), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] is True and report["errors"] == [] and report["warnings"] == []
+
+
+def test_a_true_pose_outside_its_window_is_a_validate_warning_naming_line_and_key(tmp_path, capsys):
+    """The format does not forbid it (only a window outside the map is an error), so it is a
+    warning: the dataset stays valid, but the user is told the sample can only score a miss."""
+    root = _hand_made(tmp_path / "ds")
+    sample(0, pose={"x": 1250.0, "y": 2100.0, "yaw": 0.0})(root)       # window x 1000..1200
+    sample(1, pose={"x": 900.0, "y": 2100.0, "yaw": 0.0})(root)        # no window: the map, x 1000..1300
+    assert main(["validate", str(root)]) == 0
+    cap = capsys.readouterr()
+    assert "format v1, valid" in cap.out
+    warns = [ln for ln in cap.err.splitlines() if ln.startswith("warning")]
+    assert len(warns) == 2, cap.err
+    assert f"{S}:1, key 'pose'" in warns[0] and "outside" in warns[0] and "1250" in warns[0]
+    assert f"{S}:2, key 'pose'" in warns[1] and "map" in warns[1]
+    assert main(["validate", str(root), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert len(report["warnings"]) == 2 and report["valid"] is True
+    sample(0, pose={"x": 1200.0, "y": 2200.0, "yaw": 0.0})(root)       # on the far corner: inside
+    sample(1, pose={"x": 1100.0, "y": 2100.0, "yaw": 0.0})(root)
+    assert main(["validate", str(root)]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_a_lock_of_another_host_is_not_said_to_be_gone(tmp_path):
+    import socket
+
+    from bevclassic._io import FolderLock
+
+    other = {"pid": 4242, "host": socket.gethostname() + "-elsewhere", "started": 0.0, "command": "x"}
+    (tmp_path / "run.lock").write_text(json.dumps(other))
+    with FolderLock(tmp_path) as lock:
+        text = lock.took_over_text
+    assert "pid 4242" in text and "gone" not in text and "cannot be checked from here" in text, text
+    (tmp_path / "run.lock").write_text(json.dumps(dict(other, host=socket.gethostname())))
+    with FolderLock(tmp_path) as lock:
+        assert "that process is gone" in lock.took_over_text
+
+
+def test_workers_beyond_the_cpus_are_capped_with_a_note_and_below_one_refused(tmp_path, capsys, monkeypatch):
+    """--workers 1000000 would start one process per chunk (hundreds of ~150 MB interpreters
+    on a big dataset, for CPUs that are not there): capped at the CPUs available, and said.
+    The library refused workers < 1 only in the CLI: evaluate(workers=0) ran in-process."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    from bevclassic import evaluation
+    from bevclassic.errors import ConfigError
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=40, seed=2)
+    seen = []
+
+    def pool(root, cfg, ids, workers, writer, on_result, allow_outside=False):  # in-process, counted
+        seen.append(workers)
+        evaluation._init_state(root, cfg, allow_outside)
+        try:
+            for sid in ids:
+                writer.write(evaluation._localize_one(sid))
+        finally:
+            evaluation._STATE.clear()
+
+    monkeypatch.setattr(evaluation, "_run_pool", pool)
+    cpus = evaluation.available_cpus()
+    assert main(["eval", str(root), "--out", str(tmp_path / "r"), "--quiet", "--no-plots",
+                 "--workers", "1000000", *PLANTED_SET]) == 0
+    err = capsys.readouterr().err
+    assert seen == ([cpus] if cpus > 1 else []) and f"workers 1000000: using {cpus}, the CPUs available" in err, (seen, err)
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["timing"]["last_call"]["workers"] == cpus
+    for bad in (0, -3):
+        with pytest.raises(ConfigError, match="workers must be >= 1"):
+            evaluation.evaluate(root, tmp_path / f"r{bad}", {"retriever": {"name": "test-planted"}}, workers=bad)
+        assert not (tmp_path / f"r{bad}").exists()
+
+
+@pytest.mark.parametrize("address,fragment", [
+    ("nope", "expected tcp://HOST:PORT"), ("", "expected tcp://HOST:PORT"), ("tcp://", "expected tcp://HOST:PORT"),
+    ("http://127.0.0.1:8786", "'http' is not a scheme Dask speaks"), ("tcp://[::1", "expected tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:99999", "port 99999 is not in 1..65535"), ("tcp://127.0.0.1:0", "port 0 is not in 1..65535"),
+])
+def test_a_malformed_scheduler_address_is_one_line_at_once(tmp_path, capsys, address, fragment):
+    """These waited 60 s, then a TimeoutError traceback from inside distributed (99999: a 30 s
+    connect timeout): refused before any work, naming the option."""
+    import time
+
+    root = _hand_made(tmp_path / "ds")
+    t0 = time.perf_counter()
+    assert main(["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots",
+                 "--scheduler", address]) == 2
+    err = capsys.readouterr().err
+    assert time.perf_counter() - t0 < 10 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "--scheduler" in err and repr(address) in err and fragment in err, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_well_formed_scheduler_addresses_pass_the_check():
+    from bevclassic.dist import check_scheduler_address
+
+    for a in ("tcp://head:8786", "127.0.0.1:8786", "tls://10.0.0.1:8786", "tcp://[::1]:8786", "ws://h-1.x:80"):
+        assert check_scheduler_address(a) == a
+
+
+def test_an_address_that_is_no_dask_scheduler_is_one_line_and_no_hang(tmp_path, capsys):
+    """A port that answers, but not as Dask: distributed read the reply as a frame length (a
+    MemoryError of 3 EiB) and the traceback escaped; its half-built client then hung 60 s in
+    __del__ at exit with a second traceback. Now one line, at once, the client closed."""
+    import gc
+    import socket
+    import threading
+    import time
+
+    pytest.importorskip("distributed")
+    root = _hand_made(tmp_path / "ds")
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(5)
+
+    def answer():
+        while True:
+            try:
+                c, _ = srv.accept()
+                c.sendall(b"HTTP/1.0 200 OK\r\n\r\nhello")
+                c.close()
+            except OSError:
+                return
+
+    threading.Thread(target=answer, daemon=True).start()
+    t0 = time.perf_counter()
+    try:
+        assert main(["eval", str(root), "--out", str(tmp_path / "run"), "--quiet", "--no-plots",
+                     "--scheduler", f"tcp://127.0.0.1:{srv.getsockname()[1]}"]) == 1
+        gc.collect()  # a half-built client's __del__ would hang here
+    finally:
+        srv.close()
+    err = capsys.readouterr().err
+    assert time.perf_counter() - t0 < 15 and len(err.strip().splitlines()) == 1, err
+    assert "its answer is not Dask's" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("part,name", [("data", "precious.csv"), ("eval", "notes.txt"), ("localize", "mine.png")])
+@pytest.mark.parametrize("fresh", [False, True])
+def test_demo_never_deletes_a_data_eval_or_localize_folder_it_did_not_write(tmp_path, capsys, part, name, fresh):
+    """`demo --out PROJECT` where PROJECT holds only data/ (the user's dataset): the demo took
+    data/ for its own cache, found no synth.json and deleted it with its files (eval/ and
+    localize/ likewise, --fresh or not). Now refused before anything is touched."""
+    out = tmp_path / "project"
+    (out / part).mkdir(parents=True)
+    (out / part / name).write_text("years of work")
+    argv = ["demo", "--out", str(out), "--samples", "2", "--workers", "1", "-q"] + (["--fresh"] if fresh else [])
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert str(out / part) in err and name in err and "Traceback" not in err, err
+    assert (out / part / name).read_text() == "years of work"
+    assert sorted(p.name for p in out.iterdir()) == [part]
+
+
+def test_eval_compare_says_when_the_runs_are_of_different_datasets_or_samples(tmp_path, capsys):
+    """Runs of two datasets (or of --limit 2 and all of one) were set side by side in one table,
+    no word: their rows are not a paired comparison. Now a note on stderr and in --out."""
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    make_planted_dataset(a, n=3, seed=2)
+    make_planted_dataset(b, n=3, seed=3)
+    runs = {"ra": (a, []), "rb": (b, []), "ra2": (a, ["--limit", "2"]), "ra_again": (a, [])}
+    for name, (ds, extra) in runs.items():
+        assert main(["eval", str(ds), "--out", str(tmp_path / name), "-q", "--no-plots", *PLANTED_SET, *extra]) == 0
+    capsys.readouterr()
+    assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "ra_again")]) == 0
+    assert "note" not in capsys.readouterr().err                      # same dataset, same samples
+    md = tmp_path / "t.md"
+    assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "rb"), "--out", str(md)]) == 0
+    err = capsys.readouterr().err
+    assert "different datasets" in err and str(a) in err and str(b) in err, err
+    assert "different datasets" in md.read_text()
+    assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "ra2")]) == 0
+    err = capsys.readouterr().err
+    assert "different samples" in err and "ra2" in err and "limit 2" in err, err
+
+
+def _calib(tmp_path, mutate):
+    """A nuScenes calib_pose.json (the layout nuscenes_rig reads) with one field broken."""
+    def eye4():
+        return np.eye(4).tolist()
+
+    cams = {n: {"file": f"{n}.jpg", "width": 1600, "height": 900, "cam2img": [[1266, 0, 816], [0, 1266, 491], [0, 0, 1]],
+                "cam2ego": [[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]], "lidar2cam": eye4()}
+            for n in ("CAM_FRONT",)}
+    d = {"ego2global": eye4(), "lidar": {"file": "l.bin", "lidar2ego": eye4()}, "cameras": cams}
+    mutate(d)
+    p = tmp_path / "calib_pose.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+def _set(path, value):
+    def go(d):
+        *head, last = path
+        for k in head:
+            d = d[k]
+        if value is ...:
+            del d[last]
+        else:
+            d[last] = value
+    return go
+
+
+@pytest.mark.parametrize("mutate,key", [
+    (_set(["cameras", "CAM_FRONT", "cam2img", 0, 0], float("nan")), "cameras.CAM_FRONT.cam2img"),  # ValueError tb
+    (_set(["cameras", "CAM_FRONT", "cam2ego"], [[1, 2], [3, 4]]), "cameras.CAM_FRONT.cam2ego"),
+    (_set(["cameras", "CAM_FRONT", "cam2ego"], (2 * np.eye(4)).tolist()), "cameras.CAM_FRONT"),  # no rotation
+    (_set(["cameras", "CAM_FRONT", "cam2img"], "K"), "cameras.CAM_FRONT.cam2img"),
+    (_set(["cameras", "CAM_FRONT", "width"], "wide"), "cameras.CAM_FRONT.width"),
+    (_set(["cameras", "CAM_FRONT", "file"], ...), "cameras.CAM_FRONT.file"),          # KeyError traceback
+    (_set(["cameras", "CAM_FRONT", "lidar2cam"], ...), "cameras.CAM_FRONT.lidar2cam"),
+    (_set(["cameras", "CAM_FRONT", "lidar2cam", 1, 1], float("nan")), "cameras.CAM_FRONT.lidar2cam"),  # taken
+    (_set(["lidar", "lidar2ego"], ...), "lidar.lidar2ego"),
+    (_set(["ego2global", 0, 3], float("nan")), "ego2global"),                             # taken silently
+    (_set(["cameras"], []), "cameras"),                                                   # AttributeError
+    (_set(["lidar"], None), "lidar"),
+], ids=["K NaN", "T 2x2", "T scaled", "K a string", "width a string", "no file", "no lidar2cam", "lidar2cam NaN",
+        "no lidar2ego", "ego2global NaN", "cameras a list", "lidar null"])
+def test_a_camera_calibration_file_names_the_field_it_cannot_use(tmp_path, mutate, key):
+    from bevclassic.camera.rig import nuscenes_rig
+
+    p = _calib(tmp_path, mutate)
+    with pytest.raises(InputError) as e:
+        nuscenes_rig(p, names=("CAM_FRONT",))
+    assert e.value.file == str(p) and e.value.key == key, str(e.value)
+
+
+def test_a_calibration_file_that_is_no_object_is_named(tmp_path):
+    from bevclassic.camera.rig import nuscenes_rig
+
+    p = tmp_path / "calib_pose.json"
+    p.write_text("[1, 2]")
+    with pytest.raises(InputError, match="must be a JSON object"):
+        nuscenes_rig(p, names=("CAM_FRONT",))
+    assert nuscenes_rig(_calib(tmp_path, lambda d: None), names=("CAM_FRONT",))["cameras"]["CAM_FRONT"].K[0, 0] == 1266
+
+
+def test_map_render_says_when_the_window_was_grown_to_whole_pixels(tmp_path, capsys):
+    """--window 0 0 100 0.1 at 0.5 m rendered [0, 0, 100, 0.5] (0 0 0.4 0.4: one pixel) with only the new
+    bounds printed; now a note says the window was grown and from what."""
+    src = tmp_path / "sq.geojson"
+    src.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}}]}))
+    assert main(["map", "render", str(src), "--window", "0", "0", "100", "0.1", "--out", str(tmp_path / "m.png"),
+                 "--no-preview"]) == 0
+    out = capsys.readouterr().out
+    assert "grown outward to whole 0.5 m pixels" in out and "[0, 0, 100, 0.1]" in out, out
+    assert main(["map", "render", str(src), "--window", "0", "0", "50", "50", "--out", str(tmp_path / "n.png"),
+                 "--no-preview"]) == 0
+    assert "grown" not in capsys.readouterr().out
