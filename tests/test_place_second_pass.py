@@ -150,3 +150,39 @@ def test_unknown_or_out_of_range_option_raises_through_the_config():
     assert {"place_second_pairs", "place_second_margin"} <= PyramidRetriever.QUERY_OPTIONS
     cfg = PyramidRetriever.Config()  # on by default, the tuned setting
     assert (cfg.place_second_pairs, cfg.place_second_margin, cfg.place_second_candidates) == (500, 0.03, 1600)
+
+
+def test_second_refine_reuses_the_first_pass_searches_at_the_same_result(town, map_index):
+    """The second pass's refine and re-rank search only hypotheses the first pass did not: the
+    answer is that of a second pass searching every pair afresh (up to the rounding of another
+    batch), and the truth is found. Every pair refined (ratio 0): the first pass's are among the second's."""
+    opts = dict(place_search_min_km2=0.0, place_rescore_pairs=2, place_prior_weight=0.0, place_second_pairs=20,
+                place_second_margin=0.5, place_second_candidates=0, place_refine_min_ratio=0.0)
+    q = render_query(town, HIDDEN, EgoFrame((200, 200), 0.5))
+    results, searched = [], []
+    for reuse in (True, False):
+        r = PyramidRetriever(PyramidRetriever.Config(**opts))
+        search, local, seen = r._search_hypotheses, r._local_search, []
+
+        def no_memo(*a, search=search, **k):
+            return search(*a, **{**k, "memo": None})
+
+        def counted(q_, canvas, pos, centres, *a, local=local, seen=seen, **k):
+            if k.get("kernel", "local") == "local":  # the refine's and re-rank's searches, not the rescore's
+                seen.append(len(centres))
+            return local(q_, canvas, pos, centres, *a, **k)
+
+        if not reuse:
+            r._search_hypotheses = no_memo
+        r._local_search = counted
+        results.append(r.retrieve(q, r.view(map_index, GRID)))
+        searched.append(sum(seen))
+    fresh, again = results[1], results[0]
+    assert again.debug["place_second_pass"] == fresh.debug["place_second_pass"]
+    assert again.debug["place_second_pass"]["refined"]
+    assert searched[0] < searched[1]  # the first pass's hypotheses were not searched twice
+    assert _err(again, HIDDEN) < 1.0
+    assert math.hypot(again.best.pose.x - fresh.best.pose.x, again.best.pose.y - fresh.best.pose.y) < 1e-4
+    assert abs(math.remainder(again.best.pose.yaw - fresh.best.pose.yaw, 2 * math.pi)) < 1e-5
+    assert again.best.score == pytest.approx(fresh.best.score, abs=1e-5)
+    assert again.margin == pytest.approx(fresh.margin, abs=1e-5)

@@ -563,8 +563,10 @@ class PyramidRetriever:
         pairs.sort(key=lambda p: -p[0])
         first = pairs[:cfg.max_pairs]
         qz0 = qz[0] if qz else None
+        # the refine's searches, kept for a second pass's refine of mostly the same pairs
+        memo = {} if deeper is not None and cfg.place_second_pairs > 0 else None
         out = self._refine(query, qf, qz0, index, pc, first, surface, coarse_cells, weights, active, support, sep,
-                           search_m=reach, rescored=rescored)
+                           search_m=reach, rescored=rescored, memo=memo)
         if deeper is None or cfg.place_second_pairs == 0 or not out.margin < cfg.place_second_margin:
             return out
         # 5. an unsure place search reaches deeper into the places' order: the extra rescored pairs
@@ -575,7 +577,7 @@ class PyramidRetriever:
         second = {"margin": out.margin, "extra_pairs": len(extra), "refined": merged != first}
         if merged != first:
             out = self._refine(query, qf, qz0, index, pc, merged, surface, coarse_cells, weights, active, support,
-                               sep, search_m=reach, rescored=rescored)
+                               sep, search_m=reach, rescored=rescored, memo=memo)
         out.debug["place_second_pass"] = second
         return out
 
@@ -776,7 +778,7 @@ class PyramidRetriever:
         return [(h[0], float(i), float(j), h[4]) for h, i, j in zip(hyps, fi, fj)]
 
     def _refine(self, query, qf, qz, index: PyramidIndex, pc, pairs, surface, coarse_cells, weights, active,
-                support, sep, *, search_m: float, rescored: bool = False):
+                support, sep, *, search_m: float, rescored: bool = False, memo: dict | None = None):
         """Steps 3-4: exact masked NCC around each (peak, heading) pair over +-``search_m`` (the
         best ``fine_wide_pairs`` over +-``fine_wide_search_m``), then the re-rank. ``rescored``
         pairs already sit at a refined (fractional) position: no coarse sub-pixel step."""
@@ -796,7 +798,7 @@ class PyramidRetriever:
         reaches = [cfg.fine_wide_search_m if i < cfg.fine_wide_pairs else search_m for i in range(searched)]
         fine = self._search_hypotheses(qf, index.fine, pf, centres[:searched], yaws[:searched], reaches, weights,
                                        active, support, resolution=cfg.fine_resolution, span_deg=cfg.fine_span_deg,
-                                       step_deg=cfg.fine_step_deg)
+                                       step_deg=cfg.fine_step_deg, memo=memo)
         if searched < len(pairs) and rescored:
             # the rescore's 2 m NCC at the pair's own best pose is already its fine-scale score
             rest = pairs[searched:]
@@ -823,7 +825,7 @@ class PyramidRetriever:
                 min(cfg.final_places, cfg.final_places_confident)
             if places > 0:
                 cells, entries, finals = self._rerank(query, qz, index, fine, cells, entries, coarse_cells, weights,
-                                                      active, support, sep, places=places)
+                                                      active, support, sep, places=places, memo=memo)
                 debug["final_places"] = len(finals)
                 debug["final_hypotheses"] = finals
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
@@ -840,7 +842,7 @@ class PyramidRetriever:
         return F.support_groups(self.specs, query, radius_m=cfg.radius_m, margin_m=cfg.marking_margin_m)
 
     def _rerank(self, query, qz, index: PyramidIndex, fine, cells, entries, coarse_cells, weights, active, support,
-                sep, *, places: int):
+                sep, *, places: int, memo: dict | None = None):
         """Search the best ``places`` distinct refined places again at the final resolution.
 
         The finalists take their final score; every other refined hypothesis is moved onto
@@ -867,7 +869,7 @@ class PyramidRetriever:
         again = self._search_hypotheses(qz, index.final, pz, centres, [h[4] for h in finalists],
                                         [cfg.final_search_m] * len(centres), weights, active, support,
                                         resolution=cfg.final_resolution, span_deg=cfg.final_span_deg,
-                                        step_deg=cfg.final_step_deg)
+                                        step_deg=cfg.final_step_deg, memo=memo)
         kept = [(k, fine[k], a) for k, a in zip(picked, again) if a is not None]
         if not kept:
             return cells, entries, []
@@ -884,20 +886,32 @@ class PyramidRetriever:
         return cells_f, entries, finals
 
     def _search_hypotheses(self, q, canvas: LocalCanvas, pos: C.Positions, centres, yaws, reaches, weights, active,
-                           support, *, resolution, span_deg, step_deg):
+                           support, *, resolution, span_deg, step_deg, memo: dict | None = None):
         """:meth:`_local_search` of each centre over its own reach (``reaches``, metres), in
         the centres' order. A hypothesis given twice (the place search's pairs of two places can
-        meet at one pose and heading) is searched once."""
+        meet at one pose and heading) is searched once.
+
+        ``memo`` (one query's, filled here): results of earlier calls by (canvas, centre, heading,
+        reach, headings searched); a hypothesis found there is not searched again. The second
+        pass's refine and re-rank see mostly the first pass's pairs: those keep the first
+        pass's result (the same search, up to the rounding of another batch of hypotheses)."""
         found = {}
         first = {}
+        tag = (id(canvas), resolution, span_deg, step_deg)
         for i, key in enumerate(zip(centres, yaws, reaches)):
-            first.setdefault(key, i)
+            if first.setdefault(key, i) == i and memo is not None and (tag, key) in memo:
+                found[i] = memo[(tag, key)]
         for reach in dict.fromkeys(reaches):
-            part = [i for i, r in enumerate(reaches) if r == reach and first[(centres[i], yaws[i], r)] == i]
+            part = [i for i, r in enumerate(reaches)
+                    if r == reach and first[(centres[i], yaws[i], r)] == i and i not in found]
+            if not part:
+                continue
             hyps = self._local_search(q, canvas, pos, [centres[i] for i in part], [yaws[i] for i in part], weights,
                                       active, support, resolution=resolution, search_m=reach, span_deg=span_deg,
                                       step_deg=step_deg)
             found.update(zip(part, hyps))
+            if memo is not None:
+                memo.update(((tag, (centres[i], yaws[i], reach)), h) for i, h in zip(part, hyps))
         return [found[first[key]] for key in zip(centres, yaws, reaches)]
 
     def _local_search(self, q: F.QueryPyramid, canvas: LocalCanvas, pos: C.Positions, centres, yaws, weights,
