@@ -313,7 +313,7 @@ def masked_ncc_shifted(patches: np.ndarray, which: np.ndarray, vals: np.ndarray,
 def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_var):
     """:func:`masked_ncc_shifted` of channels sharing one weight, over a template box:
     ``vals`` (T, K, h, w), ``wts`` (T, 1, h, w), ``tix`` (R,) the template of each hypothesis."""
-    from numpy.lib.stride_tricks import as_strided
+    from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
     t_n, k_n, sh, sw = vals.shape
     r_n = len(which)
@@ -342,9 +342,14 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
     sub[:, 0] = patches[pats].reshape(len(pats), k_n, length)
     np.multiply(sub[:, 0], sub[:, 0], out=sub[:, 1])
     q_n = len(keys)
+    # patches whose map is only partly known under this box: their pairs take the known-masked
+    # moments (support, sums of the template's values and squares), one product per patch; the
+    # rest (also a patch past the map's edge whose unknown part lies outside this box) the
+    # template's own, as without ``known``
+    part = np.zeros(len(pats), bool)
     if known is not None:
-        kn = np.ascontiguousarray(known[pats], np.float32).reshape(len(pats), length)
-        nn, sq, qsq = (np.empty((q_n, k_n, o), np.float32) for _ in range(3))
+        kn = np.asarray(known[pats], np.float32)
+        part = kn.reshape(len(pats), length).min(1, initial=1.0) < 1.0 - 1e-6
     a = np.empty((q_n, k_n, o), np.float32)
     bb = np.empty((q_n, 2, k_n, o), np.float32)
     # a bank of consecutive templates, each as the rows of one matrix per kind (its values per
@@ -354,8 +359,7 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
     # templates takes all its offsets in one assignment per kind, and the pixels a template does
     # not reach stay 0 for every template. The bank holds ~1 MB (it stays in cache: a larger one
     # is slower); a run past its end starts a new one at the run's first template
-    nq = k_n if known is not None else 0
-    kinds = k_n + 1 + nq
+    kinds = k_n + 1
     cap = int(min(t_n, max(size.max(initial=1), _BATCH_FLOATS // 4 // (kinds * o * length))))
     slots = np.zeros((kinds, cap, o, ph, pw), np.float32)
     st = slots.strides
@@ -372,8 +376,6 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
             m = b1 - b0
             view[:k_n, :m] = vals[b0:b1].transpose(1, 0, 2, 3)[:, :, None, None]
             view[k_n, :m] = wts[b0:b1, 0][:, None, None]
-            if nq:
-                view[k_n + 1:, :m] = qq[b0:b1].transpose(1, 0, 2, 3)[:, :, None, None]
         cols = flat[:, u0 - b0:u0 - b0 + n_t].reshape(kinds, n_t * o, length)  # a view
         for lo in range(g0, g1, step):
             runs = order[lo:min(lo + step, g1)]
@@ -386,19 +388,33 @@ def _masked_ncc_shifted_box(patches, which, vals, wts, tix, *, span, known, min_
             # the map's and its squares' sums under the weight, every channel in one product
             bv = _small_matmul(x.reshape(n * 2 * k_n, length), cols[k_n].T)
             bb[at] = bv.reshape(n, 2, k_n, n_t, o).transpose(0, 3, 1, 2, 4)
-            if nq:
-                kk = _small_matmul(kn[patch[runs]], cols.transpose(0, 2, 1))  # (kinds, n, n_t o)
-                kk = kk.reshape(kinds, n, n_t, o).transpose(1, 2, 0, 3)
-                sq[at], nn[at], qsq[at] = kk[:, :, :k_n], kk[:, :, k_n:k_n + 1], kk[:, :, k_n + 1:]
     inv = inv.ravel()
     shape = (r_n, k_n, span, span)
     a, b, b2 = a[inv].reshape(shape), bb[inv, 0].reshape(shape), bb[inv, 1].reshape(shape)
-    if known is None:
-        nn, sq, qsq = (moment[tix] for moment in _template_moments(vals, wts, qq))
-        return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var)
-    nn = np.maximum(nn[inv].reshape(shape), 1e-3)
-    sq, qsq = sq[inv].reshape(shape), qsq[inv].reshape(shape)
-    return _ncc_from_moments(a, b, b2, nn, sq, qsq, min_var=min_var, support=wts.sum((2, 3))[tix][..., None, None])
+    tix = np.asarray(tix).ravel()
+    edge = part[pp][inv]  # the hypotheses on partly known patches
+    out = np.empty(shape, np.float32)
+    inner = ~edge
+    if inner.any():
+        nn, sq, qsq = (moment[tix[inner]] for moment in _template_moments(vals, wts, qq))
+        out[inner] = _ncc_from_moments(a[inner], b[inner], b2[inner], nn, sq, qsq, min_var=min_var)
+    if edge.any():
+        # per partly known patch, its templates' weights, values and squared values against the
+        # known mask's windows: (templates x kinds, h w) x (h w, o)
+        nn, sq, qsq = (np.empty((q_n, c, o), np.float32) for c in (1, k_n, k_n))
+        for p in np.flatnonzero(part).tolist():
+            at = np.flatnonzero(pp == p)
+            u = uu[at]
+            kw = sliding_window_view(kn[p], (sh, sw)).reshape(o, sh * sw)
+            mom = _small_matmul(np.concatenate([wts[u], vals[u], qq[u]], 1).reshape(-1, sh * sw), kw.T)
+            mom = mom.reshape(len(at), 1 + 2 * k_n, o)
+            nn[at], sq[at], qsq[at] = mom[:, :1], mom[:, 1:1 + k_n], mom[:, 1 + k_n:]
+        ie = inv[edge]
+        nn = np.maximum(nn[ie].reshape(-1, 1, span, span), 1e-3)
+        sq, qsq = sq[ie].reshape(-1, k_n, span, span), qsq[ie].reshape(-1, k_n, span, span)
+        out[edge] = _ncc_from_moments(a[edge], b[edge], b2[edge], nn, sq, qsq, min_var=min_var,
+                                      support=wts.sum((2, 3))[tix[edge]][..., None, None])
+    return out
 
 
 def support_box(support: np.ndarray) -> tuple[slice, slice] | None:

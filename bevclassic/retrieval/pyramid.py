@@ -979,8 +979,12 @@ class PyramidRetriever:
         vals, wts = F.apply_support(vals[:, act], wts, support[0], groups, resolution=resolution)
         score = np.empty((len(which), span, span), np.float32)
         edge = known.min((1, 2))[which] < 1.0 - 1e-6
-        # few offsets per template: direct sums are cheaper than padded FFT correlations
-        for sel, kn in ((~edge, None), (edge, known)):  # patches reaching past the map: map-masked NCC
+        # few offsets per template: direct sums are cheaper than padded FFT correlations. Patches
+        # reaching past the map: map-masked NCC (the shifted kernel tells them apart itself, so
+        # that they share the templates' bank of the rest)
+        parts = ((~edge, None), (edge, known)) if kernel == "local" else \
+            ((np.ones(len(which), bool), known if edge.any() else None),)
+        for sel, kn in parts:
             if not sel.any():
                 continue
             if kernel == "local":
