@@ -58,6 +58,9 @@ def test_masked_ncc_shifted_runs_equal_brute_force(with_known, small_bank, monke
         known = np.ones((6, size, size), np.float32)
         known[1, :, :5] = 0.0  # patches reaching past the map
         known[4, 9:] = 0.0
+        # unknown only outside the second group's box (rows 2-9, columns 3-11 with the offsets):
+        # partly known for the first group, fully for the second
+        known[3, 12:] = 0.0
         patches *= known[:, None]  # the map is zero where it is unknown
     groups = np.array([0, 1, 0])
     wts = (rng.random((t_n, 2, s, s)) > 0.25).astype(np.float32) * rng.random((t_n, 2, s, s)).astype(np.float32)
@@ -74,3 +77,20 @@ def test_masked_ncc_shifted_runs_equal_brute_force(with_known, small_bank, monke
     assert np.abs(ref).max() > 0.2 and np.abs(ref[:, 1]).max() > 0.05  # both groups score
     np.testing.assert_allclose(got, ref, rtol=0, atol=2e-5)
     np.testing.assert_array_equal(got[-1], got[4])  # the twice-given hypothesis, scored alike
+
+
+def test_masked_ncc_shifted_known_everywhere_is_the_unmasked_score():
+    # a map known under every patch takes the template's own moments: bit for bit the call without
+    # ``known`` (the rescore passes ``known`` whenever any patch reaches past the map)
+    rng = np.random.default_rng(5)
+    k, s, span, t_n = 2, 10, 3, 4
+    size = s + span - 1
+    patches = rng.random((3, k, size, size)).astype(np.float32)
+    wts = rng.random((t_n, 1, s, s)).astype(np.float32)
+    vals = rng.random((t_n, k, s, s)).astype(np.float32) * wts
+    which, template = np.array([0, 0, 1, 2, 2]), np.array([0, 1, 1, 2, 3])
+    free = masked_ncc_shifted(patches, which, vals, wts, span=span, template=template)
+    known = masked_ncc_shifted(patches, which, vals, wts, span=span, template=template,
+                               known=np.ones((3, size, size), np.float32))
+    assert np.abs(free).max() > 0.1
+    np.testing.assert_array_equal(known, free)
