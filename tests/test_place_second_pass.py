@@ -149,7 +149,7 @@ def test_unknown_or_out_of_range_option_raises_through_the_config():
     # query-only: changing them does not rebuild a city's map index
     assert {"place_second_pairs", "place_second_margin"} <= PyramidRetriever.QUERY_OPTIONS
     cfg = PyramidRetriever.Config()  # on by default, the tuned setting
-    assert (cfg.place_second_pairs, cfg.place_second_margin, cfg.place_second_candidates) == (500, 0.03, 1600)
+    assert (cfg.place_second_pairs, cfg.place_second_margin, cfg.place_second_candidates) == (500, 0.02, 1600)
 
 
 def test_second_refine_reuses_the_first_pass_searches_at_the_same_result(town, map_index):

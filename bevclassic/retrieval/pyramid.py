@@ -374,12 +374,13 @@ class PyramidRetriever:
         #: the places of that deeper shortlist not in the first, ranked among them on the first's
         #: scale) are rescored too, and when any of them enters the best ``max_pairs`` the refine and
         #: re-rank run again on the merged pairs; 0 pairs: off. Confident queries take the first
-        #: pass's path alone (the same answer at the same cost). Below a margin of 0.03 lie nearly
+        #: pass's path alone (the same answer at the same cost). Below a margin of 0.02 lie nearly
         #: all of the first pass's misses and few of its finds on the tuning towns, and the second
-        #: pass finds queries the first cannot reach (eval/results/city_scale_notes.md, "Session 12,
-        #: adapt12")
+        #: pass finds queries the first cannot reach; 0.02-0.05 find the same queries there, and the
+        #: lowest sends the fewest to the second pass (eval/results/city_scale_notes.md, "Session 12,
+        #: adapt12" and "Session 12, lead")
         place_second_pairs: int = option(500, ge=0)
-        place_second_margin: float = option(0.03, ge=0.0, le=1.0)
+        place_second_margin: float = option(0.02, ge=0.0, le=1.0)
         place_second_candidates: int = option(1600, ge=0)
 
         def __post_init__(self):
