@@ -654,7 +654,8 @@ class PyramidRetriever:
                                          run=1 if hd is None else 2 * cfg.place_heading_spread + 1)
             return hd, ci, cj, vol, vol.max(1).reshape(len(ci), -1)
 
-        heads, ci, cj, vol, best = filtered(shortlist)
+        first = filtered(shortlist)
+        _, ci, cj, vol, best = first
         off = np.arange(span) - t
         rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
         cols = (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)
@@ -668,30 +669,36 @@ class PyramidRetriever:
         one = (cr == cr[:, :1]).all(1) & (cc == cc[:, :1]).all(1)
         np.maximum.at(coarse_cells, (cr[one, 0], cc[one, 0]), best[one].max(1))
         np.maximum.at(coarse_cells, (cr[~one], cc[~one]), best[~one])
-        at = best.argmax(1)
         sep = math.radians(cfg.heading_separation_deg)
-        pairs = []
         # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
         # as many places that rank best (coarse score and, with place_prior_weight, descriptor distance)
         wanted = cfg.place_rescore_pairs or cfg.max_pairs
-        rank = best.max(1)
         # (squared distances a hair below 0 are float32 cancellation; a median of 0, half the
         # shortlist matching the query exactly, e.g. an empty query on an empty map, ranks nothing)
         dist = np.maximum(dist, 0.0) if len(dist) else dist
         med = float(np.median(dist)) if len(dist) else 0.0
-        if cfg.place_prior_weight > 0 and med > 0:
-            # the distance over the query's own median: its scale varies by query (observed rings,
-            # channels) while the coarse scores' spread does not
-            rank = rank - cfg.place_prior_weight * dist / med
+
+        def ranked(best, d):
+            """Each place's best 4 m score less the prior: ``place_prior_weight`` x its descriptor
+            distance ``d`` over the first shortlist's median (the deeper shortlist's places on that
+            same scale)."""
+            r = best.max(1)
+            if cfg.place_prior_weight > 0 and med > 0:
+                # the distance over the query's own median: its scale varies by query (observed rings,
+                # channels) while the coarse scores' spread does not
+                r = r - cfg.place_prior_weight * d / med
+            return r
+
+        rank = ranked(best, dist)
         order = np.argsort(-rank, kind="stable")
 
         def mode_pairs(part, top, wanted):
             """The heading-mode pairs of the places ``top`` of ``part`` (:func:`filtered`'s) in their
             order, until ``wanted`` (with the rescore; None: all) -> (pairs, places used, each
             pair's place)."""
-            hd, ci, cj, vol, at = part
+            hd, ci, cj, vol, best = part
             out, owner = [], []
-            a_b = np.divmod(at[top], span)
+            a_b = np.divmod(best[top].argmax(1), span)
             profiles = vol[top, :, a_b[0], a_b[1]]
             if hd is not None:  # headings not tested cannot be modes
                 full = np.full((len(top), len(yaws)), -np.inf, np.float32)
@@ -709,7 +716,6 @@ class PyramidRetriever:
                     break
             return out, used, owner
 
-        first = (heads, ci, cj, vol, at)
         pairs, used, _ = mode_pairs(first, order[:wanted], wanted)
         if cfg.place_rescore_pairs == 0:
             return pairs, surface, coarse_cells, None
@@ -740,11 +746,9 @@ class PyramidRetriever:
                 deep, d2 = deep[new], np.maximum(d2[new], 0.0)
                 if len(deep):
                     part = filtered(deep)
-                    r2 = part[4].max(1)
-                    if cfg.place_prior_weight > 0 and med > 0:  # on the first shortlist's scale
-                        r2 = r2 - cfg.place_prior_weight * d2 / med
+                    r2 = ranked(part[4], d2)
                     top2 = np.argsort(-r2, kind="stable")[:need]
-                    got2, _, owner2 = mode_pairs(part[:4] + (part[4].argmax(1),), top2, None)
+                    got2, _, owner2 = mode_pairs(part, top2, None)
                     got, keys = got + got2, keys + list(r2[owner2])
             take = np.argsort(-np.asarray(keys, float), kind="stable")[:need]
             more += [got[k] for k in take]
