@@ -9,7 +9,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
@@ -106,6 +106,11 @@ def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     return path
 
 
+def listing(names: Sequence[str], most: int = 5) -> str:
+    """The first ``most`` of ``names`` for a message ("a, b, c ..."): what a refused folder holds."""
+    return ", ".join(names[:most]) + (" ..." if len(names) > most else "")
+
+
 def check_own_folder(path: str | Path, marker: str, what: str) -> None:
     """Refuse an existing, non-empty folder without ``marker`` (the file a command writes
     last): the command's files would overwrite someone's (composite.png, bev.png, ...) or
@@ -115,9 +120,8 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
         return
     entries = sorted(p.name for p in path.iterdir())
     if entries:
-        shown = ", ".join(entries[:5]) + (" ..." if len(entries) > 5 else "")
-        raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {shown}); use a new "
-                         f"or empty folder", file=path)
+        raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {listing(entries)}); "
+                         "use a new or empty folder", file=path)
 
 
 def check_out_file(path: str | Path, *, option: str = "--out") -> Path:

@@ -26,7 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import load_json
+from ._io import listing, load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
@@ -797,9 +797,8 @@ class DatasetWriter:
             raise FileExistsError(f"{root} already holds a dataset; pass overwrite=True to replace it")
         entries = sorted(p.name for p in root.iterdir())
         if entries:
-            shown = ", ".join(entries[:5]) + (" ..." if len(entries) > 5 else "")
-            raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {shown}); use a new or "
-                                  f"empty folder")
+            raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "
+                                  "use a new or empty folder")
 
     def add_map(self, name: str, raster: MapRaster) -> str:
         """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""

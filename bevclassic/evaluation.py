@@ -47,7 +47,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text
+from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text, listing
 from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
@@ -274,9 +274,8 @@ def check_run_folder(out: str | Path) -> None:
         return
     entries = sorted(p.name for p in out.iterdir() if p.name != LOCK_FILE)
     if entries and not _is_run_folder(out):
-        shown = ", ".join(entries[:5]) + (" ..." if len(entries) > 5 else "")
         raise InputError(f"folder is not empty and is not a bevclassic run folder (no {CONFIG_FILE} of a "
-                         f"run, no {PREDICTIONS_FILE}; it holds {shown}); use a new or empty folder",
+                         f"run, no {PREDICTIONS_FILE}; it holds {listing(entries)}); use a new or empty folder",
                          file=out)
 
 

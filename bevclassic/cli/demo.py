@@ -46,7 +46,7 @@ def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
 
 
 def run(args) -> int:
-    from .._io import check_out_dir
+    from .._io import check_out_dir, listing
     from ..dataset import Dataset
     from ..debug import write_bundle
     from ..evaluation import evaluate, run_summary
@@ -61,8 +61,8 @@ def run(args) -> int:
     mine = [out / n for n in _DEMO_PARTS]
     strangers = sorted(p.name for p in out.iterdir() if p not in mine) if out.is_dir() else []
     if strangers:  # the demo deletes and rewrites its parts: never inside someone else's folder
-        print(f"bevclassic demo: error: {out} holds files the demo did not write ({', '.join(strangers[:5])}"
-              f"{' ...' if len(strangers) > 5 else ''}); pick an empty or new --out", file=sys.stderr)
+        print(f"bevclassic demo: error: {out} holds files the demo did not write ({listing(strangers)}); "
+              f"pick an empty or new --out", file=sys.stderr)
         return 2
     # its own parts only: a data/ without synth.json, an eval/ that is no run folder, a localize/
     # without bundle.json are someone's (a project's dataset), never deleted nor written into
