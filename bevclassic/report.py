@@ -8,7 +8,6 @@ paper gives them; '-' where it does not.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -145,20 +144,14 @@ def _frames_used(metrics: dict, config: dict) -> str:
 
 def load_run(folder: str | Path) -> tuple[dict, dict]:
     """(metrics, config record) of a run folder; errors name the missing file."""
+    from ._io import load_json
     from .errors import InputError
 
     folder = Path(folder)
     out = []
     for name in ("metrics.json", "config.json"):
         p = folder / name
-        if not p.is_file():
-            raise InputError(f"not an eval run folder: {name} not found", file=p)
-        try:
-            out.append(json.loads(p.read_text(encoding="utf-8")))
-        except json.JSONDecodeError as e:
-            raise InputError(f"malformed JSON ({e.msg})", file=p, line=e.lineno) from None
-        except RecursionError:
-            raise InputError("JSON nested too deeply", file=p) from None
+        out.append(load_json(p, what=f"not an eval run folder: {name}"))
         if not isinstance(out[-1], dict):
             raise InputError(f"must be a JSON object, got {type(out[-1]).__name__}", file=p)
     _check_metrics(out[0], folder / "metrics.json")
