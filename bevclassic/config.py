@@ -23,7 +23,7 @@ from typing import Any, Iterator, Mapping
 from .errors import ConfigError
 
 __all__ = ["from_mapping", "to_mapping", "parse_overrides", "apply_overrides", "fields_of", "Range",
-           "option", "option_range", "check_options", "NAME_RULES"]
+           "option", "option_range", "check_options", "NAME_RULES", "load_config_json"]
 
 
 @dataclass(frozen=True)
@@ -268,6 +268,20 @@ def to_mapping(obj) -> Any:
     if isinstance(obj, dict):
         return {k: to_mapping(v) for k, v in obj.items()}
     return obj
+
+
+def load_config_json(path) -> Any:
+    """Parse a JSON file of settings (a preset file, a p_2m table); malformed or too deeply
+    nested JSON raises :class:`ConfigError` naming the file (and the line)."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: JSON nested too deeply") from None
 
 
 def _parse_value(text: str, key: str) -> Any:

@@ -51,7 +51,6 @@ share what the answer leaves (:func:`_coherent`).
 from __future__ import annotations
 
 import functools
-import json
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -59,6 +58,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .config import load_config_json
 from .errors import ConfigError
 from .geometry import Pose2D, wrap_angle
 
@@ -576,16 +576,7 @@ def _load(path: str) -> P2MModel:
     if not p.is_file():
         raise ConfigError(f"p_2m table not found: {p} (fit it with eval/fit_p2m.py, or set "
                           "calibration=none)")
-    return P2MModel.from_dict(_read_json(p), where=str(p))
-
-
-def _read_json(p: Path) -> dict:
-    try:
-        return json.loads(p.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{p}:{e.lineno}: malformed JSON ({e.msg})") from None
-    except RecursionError:
-        raise ConfigError(f"{p}: JSON nested too deeply") from None
+    return P2MModel.from_dict(load_config_json(p), where=str(p))
 
 
 def load_model(config) -> P2MModel | None:
@@ -639,7 +630,7 @@ def _load_area(path: str) -> AreaCorrection | None:
     p = Path(path)
     if not p.is_file():
         return None  # a family without whole-map tuning rows: no correction
-    return AreaCorrection.from_dict(_read_json(p), where=str(p))
+    return AreaCorrection.from_dict(load_config_json(p), where=str(p))
 
 
 def load_area_correction(config) -> AreaCorrection | None:

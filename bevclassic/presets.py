@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 from typing import Mapping
 
-from .config import apply_overrides
+from .config import apply_overrides, load_config_json
 from .errors import ConfigError
 
 __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "write_mirror"]
@@ -110,12 +110,7 @@ def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -
     if name_or_file.endswith(".json"):
         if not path.is_file():
             raise ConfigError(f"preset file not found: {path}")
-        try:
-            base = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
-        except RecursionError:
-            raise ConfigError(f"{path}: JSON nested too deeply") from None
+        base = load_config_json(path)
         if not isinstance(base, Mapping):
             raise ConfigError(f"{path}: a preset file must be a JSON object of localizer options, got "
                               f"{type(base).__name__}")
