@@ -22,6 +22,13 @@ def add_arguments(p):
                    help="print at most N errors, then their count (default 50; 0: all)")
 
 
+def _capped(items: list, cap: int) -> tuple[list, str]:
+    """The first ``cap`` of ``items`` (all when ``cap`` <= 0) and what says how many more there are."""
+    shown = items if cap <= 0 else items[:cap]
+    more = f" ({len(items) - len(shown)} more not shown; --max-errors 0 shows all)" if len(shown) < len(items) else ""
+    return shown, more
+
+
 def run(args) -> int:
     from ..config import parse_overrides
     from ..dataset import validate_dataset
@@ -43,16 +50,15 @@ def run(args) -> int:
         report.update((k, v) for k, v in summary.items() if k not in report)
         print(json.dumps(report, indent=2))
     warnings = summary.get("warnings", [])
-    for w in warnings if args.max_errors <= 0 else warnings[:args.max_errors]:
+    shown, more = _capped(warnings, args.max_errors)
+    for w in shown:
         print(f"warning: {w}", file=sys.stderr)
-    if args.max_errors > 0 and len(warnings) > args.max_errors:
-        print(f"{len(warnings)} warning(s) ({len(warnings) - args.max_errors} more not shown; --max-errors 0 "
-              f"shows all)", file=sys.stderr)
+    if more:
+        print(f"{len(warnings)} warning(s){more}", file=sys.stderr)
     if errors:
-        shown = errors if args.max_errors <= 0 else errors[:args.max_errors]
+        shown, more = _capped(errors, args.max_errors)
         for e in shown:
             print(e, file=sys.stderr)
-        more = f" ({len(errors) - len(shown)} more not shown; --max-errors 0 shows all)" if len(shown) < len(errors) else ""
         print(f"{len(errors)} error(s) in {args.dataset}{more}", file=sys.stderr)
         return 1
     if args.json:
