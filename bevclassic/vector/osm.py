@@ -110,6 +110,11 @@ _DIVIDER = (0.12, (3.0, 6.0))
 _WIDTH_RE = re.compile(r"^\s*(\d+(?:[.,]\d+)?)\s*(m|meters?|metres?)?\s*$")
 
 
+def _note(notes: dict[str, int], what: str, n: int = 1) -> None:
+    """Count ``n`` more of ``what`` among the map's notes (what was ignored or repaired)."""
+    notes[what] = notes.get(what, 0) + n
+
+
 def _width(tags, key, notes, where) -> float | None:
     v = tags.get(key)
     if v is None:
@@ -117,7 +122,7 @@ def _width(tags, key, notes, where) -> float | None:
     m = _WIDTH_RE.match(v)
     w = float(m.group(1).replace(",", ".")) if m else None
     if w is None or not 1.0 <= w <= 40.0:
-        notes[f"ignored {key}={v!r} (not 1..40 m)"] = notes.get(f"ignored {key}={v!r} (not 1..40 m)", 0) + 1
+        _note(notes, f"ignored {key}={v!r} (not 1..40 m)")
         return None
     return w
 
@@ -131,7 +136,7 @@ def _lanes(tags, notes) -> int | None:
     except ValueError:
         n = None
     if n is None or not 1 <= n <= 12:  # the class's width is used instead: said, as for width
-        notes[f"ignored lanes={v!r} (not 1..12)"] = notes.get(f"ignored lanes={v!r} (not 1..12)", 0) + 1
+        _note(notes, f"ignored lanes={v!r} (not 1..12)")
         return None
     return n
 
@@ -198,7 +203,7 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     notes: dict[str, int] = {}
 
     def note(what: str, n: int = 1):
-        notes[what] = notes.get(what, 0) + n
+        _note(notes, what, n)
 
     roads: list[_Road] = []
     walks: list[tuple[str, np.ndarray, float]] = []        # (id, lonlat, width)
