@@ -5,12 +5,14 @@ Each town (``write_dataset`` noisy, its seed and side) is searched as a whole by
 process so that the machine's load hits them alike; ``window`` variants search the sample's
 500 m window instead (the time the whole-map search is compared with). Prints, per town and
 pooled: R@1m count, median and mean CPU ms (retrieve + align + integrity, ``time.process_time``),
-each over the window variant's, how many queries took the place search's second pass, and the queries won / lost against the first whole-map variant.
+each over the window variant's, how many queries took the place search's second pass, and the
+queries won / lost against the first whole-map variant.
 
 ``--report DATASET:QUERIES`` adds existing whole-town datasets of any seed (held out): for
-reporting settings already chosen, never for choosing them. With ``--base REV`` a variant written ``base:NAME=JSON`` runs the code of git revision ``REV``
-(its ``bevclassic`` exported as a package ``bevbase``) in the same process, so that a code change
-is timed against the code before it query by query, as a settings change is.
+reporting settings already chosen, never for choosing them. With ``--base REV`` a variant
+written ``base:NAME=JSON`` runs the code of git revision ``REV`` (its ``bevclassic`` exported as
+a package ``bevbase``) in the same process, so that a code change is timed against the code
+before it query by query, as a settings change is.
 
 Reproduce ``city_scale_notes.md`` "Session 8, lead" (run 2; tuning seeds < 100 only)::
 
