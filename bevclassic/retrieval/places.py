@@ -171,20 +171,13 @@ class PlaceIndex:
             self._cache["described"] = (cols, np.ascontiguousarray(self.desc.reshape(len(self.xy), -1)[:, cols]))
         return self._cache["described"]
 
-    def _nearest(self, q: "QueryDescriptor", k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The ``k`` places of least :meth:`distances` over the query's rings (any order) and
-        those distances.
-
-        Exact, but most places are ruled out by a lower bound: the distance in the
-        :data:`PRUNE_DIMS` principal directions of the places' descriptors over those rings (a
-        projection on orthonormal directions never lengthens a difference). Among the ``2k``
-        places of least bound, the ``k``-th least distance ``t`` bounds the ``k``-th nearest
-        place's, so only the places whose bound is within ``t`` (~2-5 % at 25 km2) are measured
-        exactly. The directions are found once per number of rings, on every ~20,000th place."""
-        cols, flat = self._described()
-        rings = q.rings
+    def _pruning(self, rings: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_nearest`'s lower bound over the first ``rings`` rings (cached): the mean and the
+        :data:`PRUNE_DIMS` principal directions of the places' described dimensions (found on
+        every ~20,000th place), each place's projection on them and its shrunk squared norm."""
         key = ("principal", rings)
         if key not in self._cache:
+            cols, flat = self._described()
             # the described dimensions of the first ``rings`` rings
             seen = np.flatnonzero(np.unravel_index(cols, self.desc.shape[1:])[1] < rings)
             sample = flat[::max(1, len(flat) // 20_000)][:, seen].astype(np.float64)
@@ -199,7 +192,32 @@ class PlaceIndex:
             # itself to leave room for the rounding (the bound only gets weaker)
             shrunk = np.einsum("nk,nk->n", proj, proj) * np.float32(1 - 1e-4)
             self._cache[key] = (mu32, b32, proj, shrunk)
-        mu, basis, proj, shrunk = self._cache[key]
+        return self._cache[key]
+
+    def warm(self) -> "PlaceIndex":
+        """Build the search's caches of the map now (:meth:`_described` and :meth:`_pruning` for
+        every number of rings a query can observe), not in the first query: they belong to the
+        map (~0.4 s at 25 km2), and a first query that built them took ~4x the time of the next.
+        Returns ``self``."""
+        if len(self.xy):
+            self._described()
+            for rings in range(1, self.desc.shape[2] + 1):
+                self._pruning(rings)
+        return self
+
+    def _nearest(self, q: "QueryDescriptor", k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` places of least :meth:`distances` over the query's rings (any order) and
+        those distances.
+
+        Exact, but most places are ruled out by a lower bound: the distance in the
+        :data:`PRUNE_DIMS` principal directions of the places' descriptors over those rings (a
+        projection on orthonormal directions never lengthens a difference). Among the ``2k``
+        places of least bound, the ``k``-th least distance ``t`` bounds the ``k``-th nearest
+        place's, so only the places whose bound is within ``t`` (~2-5 % at 25 km2) are measured
+        exactly. The directions are found once per number of rings, on every ~20,000th place."""
+        rings = q.rings
+        cols, _ = self._described()
+        mu, basis, proj, shrunk = self._pruning(rings)
         qv = self._ring_vector(q.mag, rings)
         z = (qv[cols] - mu) @ basis
         zz, qq = float(z @ z), float(qv @ qv)
