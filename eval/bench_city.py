@@ -13,7 +13,8 @@ wheel: ``build_from_map`` on ``bevclassic.vector.osm``). Each query is localized
 Windows are views of the one map index. Each map runs in its own subprocess (after its
 dataset was written by another): ``peak MB`` is that process's peak resident memory (map
 raster, map index, search). Times are
-``time.process_time`` (one core): ``index s`` builds the map index once, ``ms/q`` is
+``time.process_time`` (one core): ``index s`` builds the map index once (with the place
+search's caches, which its whole-map view builds: ``PlaceIndex.warm``), ``ms/q`` is
 retrieve + align per query (the median). ``map-fft`` is skipped above ``--fft-max-km2``.
 
 Usage::
@@ -124,7 +125,10 @@ def _one(name: str, work: Path, queries: int, fft_max_km2: float, seed_base: int
                 grid, window = whole, full
             if grid not in views:
                 views.clear()
+                tv = time.process_time()
                 views[grid] = loc.retriever.view(map_index, grid)
+                if mode == "map-places":  # the one view that builds the place search's caches
+                    index_s += time.process_time() - tv
             t = time.process_time()
             r = loc.localize(inputs, window, grid, index=views[grid], history=history)
             dt = time.process_time() - t

@@ -6,7 +6,10 @@ process so that the machine's load hits them alike; ``window`` variants search t
 500 m window instead (the time the whole-map search is compared with). Prints, per town and
 pooled: R@1m count, median and mean CPU ms (retrieve + align + integrity, ``time.process_time``),
 each over the window variant's, how many queries took the place search's second pass, and the
-queries won / lost against the first whole-map variant.
+queries won / lost against the first whole-map variant. Every variant localizes the town's first
+query once, untimed, before the timed loop: one-time work of a map (an index's caches built
+lazily by older code) is not charged to one query of the 40 (``bench_city.py`` reports the index's
+build time, these caches included).
 
 ``--report DATASET:QUERIES`` adds existing whole-town datasets of any seed (held out): for
 reporting settings already chosen, never for choosing them. With ``--base REV`` a variant
@@ -108,6 +111,14 @@ def run_town(path: Path, n: int, variants: dict[str, dict],
     views: dict = {}
     rows: dict[str, list[dict]] = {k: [] for k in variants}
     names = list(variants)
+    loaded = {p: m["localizer"].load_inputs(data[p][0], data[p][1][0]) for p, m in mods.items()}
+    for name in names:  # the untimed warm-up query (see the module docstring)
+        ds, samples, full = data[package[name]]
+        grid, window = (ds.grid(samples[0]), None) if name.startswith("window") else (whole, full)
+        window = full.crop(grid.window) if window is None else window
+        views[(name, grid)] = locs[name].retriever.view(index_of[name], grid)
+        inputs, history = loaded[package[name]]
+        locs[name].localize(inputs, window, grid, index=views[(name, grid)], history=history)
     for qi in range(len(samples)):
         loaded = {p: m["localizer"].load_inputs(data[p][0], data[p][1][qi]) for p, m in mods.items()}
         for name in names[qi % len(names):] + names[:qi % len(names)]:
