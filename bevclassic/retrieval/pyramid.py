@@ -695,12 +695,11 @@ class PyramidRetriever:
         rank = ranked(best, dist)
         order = np.argsort(-rank, kind="stable")
 
-        def mode_pairs(part, top, wanted):
-            """The heading-mode pairs of the places ``top`` of ``part`` (:func:`filtered`'s) in their
-            order, until ``wanted`` (with the rescore; None: all) -> (pairs, places used, each
-            pair's place)."""
+        def mode_rows(part, top):
+            """Each place of ``top`` (indices into :func:`filtered`'s ``part``), in order, with its
+            heading-mode pairs, lazily: the modes' per-place loop runs only for the places a caller
+            reaches (the second pass's merge stops after the pairs it takes) -> (place, pairs)."""
             hd, ci, cj, vol, best = part
-            out, owner = [], []
             a_b = np.divmod(best[top].argmax(1), span)
             profiles = vol[top, :, a_b[0], a_b[1]]
             if hd is not None:  # headings not tested cannot be modes
@@ -708,18 +707,42 @@ class PyramidRetriever:
                 full[np.arange(len(top))[:, None], hd[top]] = profiles
                 profiles = full
             modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
-            used = len(top)
-            for n, (p, a, b, found) in enumerate(zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes)):
-                for yaw, s in found:
-                    if np.isfinite(s):
-                        out.append((s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw))
-                        owner.append(p)
-                if cfg.place_rescore_pairs and wanted is not None and len(out) >= wanted:
+            for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
+                yield p, [(s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw) for yaw, s in found if np.isfinite(s)]
+
+        def mode_pairs(part, top, wanted):
+            """The heading-mode pairs of the places ``top`` of ``part`` in their order, until
+            ``wanted`` -> (pairs, places used)."""
+            out, used = [], len(top)
+            for n, (_, got) in enumerate(mode_rows(part, top)):
+                out += got
+                if len(out) >= wanted:
                     used = n + 1
                     break
-            return out, used, owner
+            return out, used
 
-        pairs, used, _ = mode_pairs(first, order[:wanted], wanted)
+        def merged_pairs(parts, need):
+            """The first ``need`` pairs of the places of ``parts`` ((part, places, their keys), each
+            in order of non-increasing key) taken by their place's key, highest first, an earlier
+            part's place first on ties: a stable sort of all their pairs by key, without the modes
+            of the places past the ``need``-th pair."""
+            rows = [mode_rows(part, top) for part, top, _ in parts]
+            keys = [np.asarray(k, float)[top] for _, top, k in parts]
+            at = [0] * len(parts)
+            heads = [next(r, None) for r in rows]
+            out = []
+            while len(out) < need:
+                live = [i for i, h in enumerate(heads) if h is not None]
+                if not live:
+                    break
+                # the highest key; on ties the earliest part (max returns the first of equal keys)
+                i = max(live, key=lambda i: keys[i][at[i]])
+                out += heads[i][1]
+                at[i] += 1
+                heads[i] = next(rows[i], None)
+            return out[:need]
+
+        pairs, used = mode_pairs(first, order[:wanted], wanted if cfg.place_rescore_pairs else math.inf)
         if cfg.place_rescore_pairs == 0:
             return pairs, surface, coarse_cells, None
         by_coarse = sorted(pairs, key=lambda p: -p[0])
@@ -735,9 +758,7 @@ class PyramidRetriever:
             need = n - len(more)
             if need <= 0:
                 return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
-            rest = order[used:used + need]
-            got, _, owner = mode_pairs(first, rest, None)
-            keys = list(rank[owner])
+            parts = [(first, order[used:used + need], rank)]
             if cfg.place_second_candidates > cfg.place_candidates:
                 pool = int(math.ceil(cfg.place_phase_pool * cfg.place_second_candidates / cfg.place_candidates))
                 deep, d2 = index.places.best(qd, cfg.place_second_candidates, cfg.place_separation_m,
@@ -750,11 +771,8 @@ class PyramidRetriever:
                 if len(deep):
                     part = filtered(deep)
                     r2 = ranked(part[4], d2)
-                    top2 = np.argsort(-r2, kind="stable")[:need]
-                    got2, _, owner2 = mode_pairs(part, top2, None)
-                    got, keys = got + got2, keys + list(r2[owner2])
-            take = np.argsort(-np.asarray(keys, float), kind="stable")[:need]
-            more += [got[k] for k in take]
+                    parts.append((part, np.argsort(-r2, kind="stable")[:need], r2))
+            more += merged_pairs(parts, need)
             return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
 
         return pairs, surface, coarse_cells, deeper
