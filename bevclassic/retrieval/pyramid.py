@@ -697,18 +697,23 @@ class PyramidRetriever:
 
         def mode_rows(part, top):
             """Each place of ``top`` (indices into :func:`filtered`'s ``part``), in order, with its
-            heading-mode pairs, lazily: the modes' per-place loop runs only for the places a caller
-            reaches (the second pass's merge stops after the pairs it takes) -> (place, pairs)."""
+            heading-mode pairs, lazily: the modes are found for a block of places at a time, and only
+            for the blocks a caller reaches (the first pass stops at its rescore budget, the second
+            pass's merge after the pairs it takes; each place's modes are its own row's) -> (place,
+            pairs)."""
             hd, ci, cj, vol, best = part
-            a_b = np.divmod(best[top].argmax(1), span)
-            profiles = vol[top, :, a_b[0], a_b[1]]
-            if hd is not None:  # headings not tested cannot be modes
-                full = np.full((len(top), len(yaws)), -np.inf, np.float32)
-                full[np.arange(len(top))[:, None], hd[top]] = profiles
-                profiles = full
-            modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
-            for p, a, b, found in zip(top.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
-                yield p, [(s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw) for yaw, s in found if np.isfinite(s)]
+            for lo in range(0, len(top), 32):
+                block = top[lo:lo + 32]
+                a_b = np.divmod(best[block].argmax(1), span)
+                profiles = vol[block, :, a_b[0], a_b[1]]
+                if hd is not None:  # headings not tested cannot be modes
+                    full = np.full((len(block), len(yaws)), -np.inf, np.float32)
+                    full[np.arange(len(block))[:, None], hd[block]] = profiles
+                    profiles = full
+                modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
+                for p, a, b, found in zip(block.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
+                    yield p, [(s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw) for yaw, s in found
+                              if np.isfinite(s)]
 
         def mode_pairs(part, top, wanted):
             """The heading-mode pairs of the places ``top`` of ``part`` in their order, until
