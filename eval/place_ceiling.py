@@ -39,6 +39,12 @@ import numpy as np
 
 BUILD = ("rings", "harmonics", "marking_rings", "noise", "noise_floor", "weights")
 QUERY = ("phase_weight", "pool", "candidates", "min_coverage")
+#: the second key (the 2-D Fourier magnitude of each channel's disc patch, eval/_fourier_key.py) and
+#: how it ranks the places: ``key`` "ring" (main's), "fourier" (alone), "sum" (ring + ``fuse_weight``
+#: x Fourier distance, each over its median over the map), "rank" (place ranks, same weight)
+FOURIER = ("key", "fuse_weight", "fuse_pool", "fourier_pool", "fourier_phase", "joint", "fourier", "fourier_noise", "fourier_floor")
+FOURIER_DEFAULT = {"nfft": 32, "bands": [1.5, 3, 4.5, 6.5, 9, 12, 16.5], "harmonics": [0, 2, 4],
+                   "taper_m": 50.0, "mark_taper_m": 26.0, "log": False}
 
 
 def _variant(text: str) -> tuple[str, dict]:
@@ -47,9 +53,9 @@ def _variant(text: str) -> tuple[str, dict]:
         v = json.loads(opts or "{}")
     except json.JSONDecodeError as e:
         raise SystemExit(f"--variants {text!r}: the options after '=' must be a JSON object ({e.msg})") from None
-    bad = set(v) - set(BUILD) - set(QUERY)
+    bad = set(v) - set(BUILD) - set(QUERY) - set(FOURIER)
     if bad:
-        raise SystemExit(f"--variants {name}: unknown keys {sorted(bad)} (known: {BUILD + QUERY})")
+        raise SystemExit(f"--variants {name}: unknown keys {sorted(bad)} (known: {BUILD + QUERY + FOURIER})")
     return name, v
 
 
@@ -93,6 +99,8 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
     from bevclassic.retrieval import _features as F
     from bevclassic.retrieval import places as P
 
+    import _fourier_key as FK
+
     ds = Dataset(path)
     samples = list(ds)[:n]
     full = ds.load_map(samples[0].map)
@@ -116,7 +124,24 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
         pi, bt = built[key]
         nbytes = sum(a.nbytes for a in pi.arrays().values())
         out[name] = {"rows": [], "bytes": nbytes, "build_s": bt, "noise": None, "count": None,
-                     "names": [r.specs[c].name for c in pi.channels], "scale": pi.scale}
+                     "names": [r.specs[c].name for c in pi.channels], "scale": pi.scale,
+                     "fnoise": None, "fcount": None}
+        if v.get("key", "ring") != "ring":
+            fo = _fourier_opts(v, r.specs, pi.channels)
+            fkey = json.dumps(fo, sort_keys=True)
+            if fkey not in built:
+                t = time.process_time()
+                res = coarse.frame.resolution
+                bx0, _, _, by1 = coarse.frame.bounds
+                jj = np.unique(np.round((pi.xy[:, 0] - bx0) / res).astype(int))
+                ii = np.unique(np.round((by1 - pi.xy[:, 1]) / res).astype(int))
+                assert len(ii) * len(jj) == len(pi.xy)
+                zc = FK.place_fourier(coarse, pi.channels, ii, jj, sc, res, fo)
+                feat = np.abs(zc)
+                mean, std = feat.mean(0), np.maximum(feat.std(0), 1e-6)
+                built[fkey] = ((feat - mean) / std, mean, std, time.process_time() - t, zc / std)
+            out[name]["fourier_build_s"] = built[fkey][3]
+            out[name]["bytes_fourier"] = built[fkey][0].nbytes
     names = list(variants)
     for qi, s in enumerate(samples):
         inputs, _ = load_inputs(ds, s)
@@ -130,11 +155,28 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
             if qd.rings == 0:
                 out[name]["rows"].append({"id": s.id, "rank": math.inf, "s": 0.0})
                 continue
-            t = time.process_time()
-            pi.best(qd, q["candidates"], cfg.place_separation_m, phase_weight=q["phase_weight"], pool=q["pool"])
-            dt = time.process_time() - t
-            ranked = pi.best(qd, max(rank_n, q["candidates"]), cfg.place_separation_m,
-                             phase_weight=q["phase_weight"], pool=q["pool"])
+            v = variants[name]
+            if v.get("key", "ring") != "ring":
+                fo = _fourier_opts(v, r.specs, pi.channels)
+                fz, fmean, fstd, _, fzc = built[json.dumps(fo, sort_keys=True)]
+                fqc = FK.query_fourier(qc, pi.channels, sc, coarse.frame.resolution, fo)
+                fq = (np.abs(fqc) - fmean) / fstd
+                fqc = fqc / fstd
+                fscale = _fourier_scale(v, r.specs, pi.channels, fz.shape[1:])
+                t = time.process_time()
+                ranked = _fused_rank(pi, qd, fz, fq, fscale, v, q, cfg.place_separation_m, (fzc, fqc, fo))
+                dt = time.process_time() - t
+                at = int(np.argmin(np.hypot(*(pi.xy - [s.pose.x, s.pose.y]).T)))
+                o = out[name]
+                fd = (fq - fz[at]) ** 2
+                o["fnoise"] = fd if o["fnoise"] is None else o["fnoise"] + fd
+                o["fcount"] = 1 if o["fcount"] is None else o["fcount"] + 1
+            else:
+                t = time.process_time()
+                pi.best(qd, q["candidates"], cfg.place_separation_m, phase_weight=q["phase_weight"], pool=q["pool"])
+                dt = time.process_time() - t
+                ranked = pi.best(qd, max(rank_n, q["candidates"]), cfg.place_separation_m,
+                                 phase_weight=q["phase_weight"], pool=q["pool"])
             near = np.flatnonzero(np.hypot(*(pi.xy[ranked] - [s.pose.x, s.pose.y]).T) <= near_m)
             out[name]["rows"].append({"id": s.id, "rank": int(near[0]) if len(near) else math.inf, "s": dt})
             # noise: the query's z-scored magnitudes against the place nearest the truth's, per
@@ -151,15 +193,117 @@ def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_
     return out
 
 
+def _fourier_opts(v: dict, specs, chans) -> dict:
+    fo = dict(FOURIER_DEFAULT)
+    fo.update(v.get("fourier", {}))
+    bad = set(fo) - set(FOURIER_DEFAULT)
+    if bad:
+        raise SystemExit(f"--variants: unknown fourier keys {sorted(bad)} (known: {sorted(FOURIER_DEFAULT)})")
+    from bevclassic.raster import MARKING_CLASSES
+
+    fo["marking"] = [bool(all(c in MARKING_CLASSES for c in specs[i].classes)) for i in chans]
+    return fo
+
+
+def _fourier_scale(v: dict, specs, chans, shape) -> np.ndarray:
+    """(C, D) factor of each z-scored Fourier dimension: sqrt(channel weight x noise weight)."""
+    w = np.array([specs[c].weight for c in chans], float)[:, None] * np.ones(shape)
+    noise = v.get("fourier_noise", {})
+    if isinstance(noise, str):  # "FILE#NAME": a table --fourier-noise wrote
+        path, _, key = noise.partition("#")
+        noise = json.loads(Path(path).read_text())[key]
+    if noise:
+        f = v.get("fourier_floor", 0.1)
+        w = w * (1 + f) / (np.asarray(noise, float) + f)
+    return np.sqrt(w).astype(np.float32)
+
+
+def _block_order(pi, order: np.ndarray, block_m: float) -> np.ndarray:
+    """``order`` (places, best first) with only the first place of each block kept."""
+    _, first = np.unique(pi.blocks(block_m)[order], return_index=True)
+    first.sort()
+    return order[first]
+
+
+def _fused_rank(pi, qd, fz, fq, fscale, v, q, block_m, cplx=None) -> np.ndarray:
+    """Places (one per block, best first) by the Fourier key alone or fused with the ring distance:
+    over the best ``fuse_pool`` places by ring magnitudes and the best ``fourier_pool`` by the
+    Fourier key (0: the ring pool only, the key then only re-ranks it)."""
+    fzs = (fz * fscale).reshape(len(fz), -1)
+    fqs = (fq * fscale).reshape(-1)
+    df = np.einsum("nd,nd->n", fzs, fzs) - 2.0 * (fzs @ fqs) + float(fqs @ fqs)
+    key = v["key"]
+    if key == "fourier":
+        return _block_order(pi, np.argsort(df, kind="stable"), block_m)
+    dm = pi.distances(qd.mag, qd.rings)
+    n, nf = v.get("fuse_pool", q["pool"]), v.get("fourier_pool", v.get("fuse_pool", q["pool"]))
+    part = np.argpartition(dm, n - 1)[:n]
+    if nf > 0:
+        part = np.union1d(part, np.argpartition(df, nf - 1)[:nf])
+    dr = dm[part] + q["phase_weight"] * pi.phase_distances(qd, part)
+    lam = v.get("fuse_weight", 1.0)
+    mu, joint = v.get("fourier_phase", 0.0), v.get("joint", "none")
+    if mu > 0 or joint != "none":
+        fzc, fqc, fo = cplx
+        kk = np.array(fo["harmonics"], float)
+        nb = len(fo["bands"]) - 1
+        hk = np.tile(kk, nb)  # harmonic of each Fourier dimension
+        on = hk > 0
+        zp = (fzc[part] * fscale)[:, :, on].reshape(len(part), -1)
+        zq = (fqc * fscale)[:, on].reshape(-1)
+        kd = np.broadcast_to(hk[on], fscale[:, on].shape).reshape(-1)
+        if joint == "conj":
+            zq = np.conj(zq)
+        elif joint == "phi":
+            # the ring harmonics' angle convention (from east / the vehicle's x, counter-clockwise):
+            # a place's frequency angle is measured from east towards south (-phi), a query's from
+            # its column axis (-y) towards its row axis (-x) (-phi - 90 deg)
+            zp = np.conj(zp)
+            zq = np.conj(zq) * np.exp(1j * kd * np.pi / 2)
+        yaws = np.arange(36) * (2 * np.pi / 36)
+        prod = zp * np.conj(zq)[None]
+        ang = np.outer(kd, yaws)
+        prof_f = prod.real @ np.cos(ang) - prod.imag @ np.sin(ang)  # Re sum z e^{i k yaw}
+        mags_f = np.abs(zp) @ np.abs(zq)
+        if joint != "none":
+            from bevclassic.retrieval.places import _profiles
+            prof_r = _profiles(pi.coef[part], qd, yaws)
+            mags_r = np.abs(pi.coef[part]).reshape(len(part), -1) @ np.abs(qd.coef).reshape(-1)
+            # ring phases + lam-scaled Fourier phases lined up at one heading
+            sr = q["phase_weight"] / max(float(np.median(dm[::16])), 1e-9)
+            sf = mu / max(float(np.median(df[::16])), 1e-9)
+            tot = sr * prof_r + sf * prof_f
+            pd = 2.0 * np.maximum(sr * mags_r + sf * mags_f - tot.max(1), 0.0)
+            score = dm[part] / max(float(np.median(dm[::16])), 1e-9) + lam * df[part] / max(float(np.median(df[::16])), 1e-9) + pd
+            return _block_order(pi, part[np.argsort(score, kind="stable")], block_m)
+        fpd = 2.0 * np.maximum(mags_f - prof_f.max(1), 0.0)
+        df = df.copy()
+        df[part] = df[part] + mu * fpd
+    if key == "sum":
+        score = dr / max(float(np.median(dm[::16])), 1e-9) + lam * df[part] / max(float(np.median(df[::16])), 1e-9)
+    elif key == "rank":
+        rr = np.empty(len(part))
+        rr[np.argsort(dr, kind="stable")] = np.arange(len(part))
+        rf = np.empty(len(part))
+        rf[np.argsort(df[part], kind="stable")] = np.arange(len(part))
+        score = rr + lam * rf
+    else:
+        raise SystemExit(f"--variants: key must be ring, fourier, sum or rank, got {key!r}")
+    return _block_order(pi, part[np.argsort(score, kind="stable")], block_m)
+
+
 def summary(rows: dict[str, dict], candidates: dict[str, int]) -> list[str]:
-    lines = ["  variant       median  <20  <100  <400  <cand(ceiling)  <2000   best ms   places MB"]
+    lines = ["  variant       median  <20  <100  <150  <400  <cand(ceiling)  <2000   best ms   places MB"
+             "   (counts <20 / <150 / <cand of n)"]
     for name, o in rows.items():
         rk = np.array([x["rank"] for x in o["rows"]], float)
         pct = lambda k: 100.0 * np.mean(rk < k)  # noqa: E731
         c = candidates[name]
         ms = 1000 * float(np.median([x["s"] for x in o["rows"]]))
-        lines.append(f"  {name:12s} {np.median(rk):6.1f} {pct(20):4.0f} {pct(100):5.0f} {pct(400):5.0f} "
-                     f"{pct(c):8.0f} ({c}) {pct(2000):6.0f} {ms:9.1f} {o['bytes'] / 1e6:10.0f}")
+        mb = (o["bytes"] + o.get("bytes_fourier", 0)) / 1e6
+        lines.append(f"  {name:12s} {np.median(rk):6.1f} {pct(20):4.0f} {pct(100):5.0f} {pct(150):5.0f} {pct(400):5.0f} "
+                     f"{pct(c):8.0f} ({c}) {pct(2000):6.0f} {ms:9.1f} {mb:10.0f}"
+                     f"   ({int((rk < 20).sum())} / {int((rk < 150).sum())} / {int((rk < c).sum())} of {len(rk)})")
     return lines
 
 
@@ -171,6 +315,8 @@ def main(argv=None) -> int:
     ap.add_argument("--near-m", type=float, default=12.0, help="a shortlisted place this near the truth finds it")
     ap.add_argument("--rank-n", type=int, default=4000, help="blocks ranked (ranks beyond are inf)")
     ap.add_argument("--noise", action="store_true", help="print the per-dimension noise of the first variant")
+    ap.add_argument("--fourier-noise", type=Path,
+                    help="write the pooled per-dimension noise of each Fourier variant here (JSON, name -> C x D)")
     ap.add_argument("--json", type=Path, help="also write every row here")
     a = ap.parse_args(argv)
     from _common import tuning_towns
@@ -181,6 +327,7 @@ def main(argv=None) -> int:
     pooled = {k: {"rows": [], "bytes": 0} for k in variants}
     noise_sum = noise_cnt = noise_names = None
     everything = {}
+    fsum, fcnt = {}, {}
     for seed, side, n, d in tuning_towns(a.work, a.towns):
         spec = f"{seed}:{side}:{n}"
         rows = run_town(d, n, variants, a.near_m, a.rank_n)
@@ -197,6 +344,9 @@ def main(argv=None) -> int:
             noise_cnt = first["count"] + noise_cnt if noise_cnt is not None else first["count"]
             noise_names = first["names"]
         for k in variants:
+            if rows[k]["fnoise"] is not None:
+                fsum[k] = rows[k]["fnoise"] + fsum.get(k, 0)
+                fcnt[k] = rows[k]["fcount"] + fcnt.get(k, 0)
             pooled[k]["rows"] += rows[k]["rows"]
             pooled[k]["bytes"] = max(pooled[k]["bytes"], rows[k]["bytes"])
         everything[spec] = {k: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in o.items()}
@@ -213,6 +363,8 @@ def main(argv=None) -> int:
                    "(" + ", ".join(f"{x:.2f}" for x in mean[c, r]) + ")" for r in range(mean.shape[1])]
             print(f'    "{name}": (' + ", ".join(per) + "),")
         print("}")
+    if a.fourier_noise and fsum:
+        a.fourier_noise.write_text(json.dumps({k: np.round(fsum[k] / fcnt[k], 3).tolist() for k in fsum}))
     if a.json:
         a.json.write_text(json.dumps(everything, default=float))
     return 0
