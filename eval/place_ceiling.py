@@ -20,6 +20,26 @@ z-scored magnitudes and those of the place nearest its truth (the places' own sp
 town and pooled in the form of ``places.PLACE_NOISE`` (the table was fitted as the pooled noise
 of the ``mark2`` variant below over seeds 8, 9, 20, 21; the weights are ``(1 + f) / (noise + f)``).
 
+A second place key (``eval/_fourier_key.py``, city_scale_notes.md "Session 13, desc13"): per
+channel the 2-D Fourier magnitude of the place's disc patch on the coarse canvas (mean removed, a
+radial Hann taper of ``taper_m``; marking channels ``mark_taper_m``, 0: left out), sampled in
+polar frequency ``bands`` (in bins of 1 / (nfft x 4 m)) by the magnitudes of its even circular
+``harmonics`` over the frequency angle (rotation-invariant; the query's over its observed pixels),
+z-scored over the map. Variant keys: ``key`` "fourier" (that key alone over every place), "sum"
+(the best ``fuse_pool`` places by ring magnitudes, plus the best ``fourier_pool`` by the key, ranked
+by the ring distance with its phases + ``fuse_weight`` x the key's distance, each over its median
+over the map) or "rank" (the two ranks, the same weight); ``fourier`` (the key's options),
+``fourier_noise`` (C x D noise of each z-scored dimension or ``"FILE#VARIANT"`` of a table
+``--fourier-noise`` wrote; weights ``(1 + f) / (noise + f)``, ``f = fourier_floor``),
+``fourier_phase`` (+ that weight x the phase distance of the key's harmonics, its own heading) and
+``joint`` ("phi": the key's and the rings' phases lined up at one heading). Session 13::
+
+    python eval/place_ceiling.py --work /tmp/rank6 --towns 20:5000:40 21:3000:40 22:2000:40 8:5000:30 \
+        9:5000:40 7:2000:40 --variants 'main={}' 'four={"key": "fourier"}' --fourier-noise /tmp/fn_old.json
+    python eval/place_ceiling.py --work /tmp/recall11 --towns 31:5000:40 32:5000:40 33:5000:40 \
+        --variants 'main={}' 's025={"key": "sum", "fuse_weight": 0.25, "fourier_pool": 0,
+        "fourier_noise": "/tmp/fn_old.json#four"}'
+
 Session 9 (city_scale_notes.md, "Session 9, recall4"), tuning seeds only::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python eval/place_ceiling.py --work /tmp/recall4 \\
