@@ -353,10 +353,10 @@ class PyramidRetriever:
         #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
-        #: score ranks them for the refine; 0: off (150: with the second pass below, an unsure query
+        #: score ranks them for the refine; 0: off (100: with the second pass below, an unsure query
         #: reaches the pairs past them anyway, and a confident one rarely needs them; "Session 12,
-        #: adapt12" in eval/results/city_scale_notes.md)
-        place_rescore_pairs: int = option(150, ge=0)
+        #: adapt12" and "Session 13, lead" in eval/results/city_scale_notes.md)
+        place_rescore_pairs: int = option(100, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
