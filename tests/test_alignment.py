@@ -407,21 +407,12 @@ def test_bench_fine_tells_a_search_loss_from_a_score_loss(scene):
     """eval/bench_fine.py's probe on a right answer: refined from the known pose it finds the
     answer's own basin (a tie, within the canvas' pixel phase); refined from a pose 20 m away
     (a pretend truth the answer missed) it scores lower than the answer: a score loss."""
-    import importlib.util
-    import sys
-    from pathlib import Path
+    from _eval_modules import load_eval
 
     from bevclassic.localizer import AlignedCandidate, Localizer
     from bevclassic.presets import resolve
 
-    eval_dir = Path(__file__).resolve().parents[1] / "eval"
-    sys.path.insert(0, str(eval_dir))
-    try:
-        spec = importlib.util.spec_from_file_location("bench_fine", eval_dir / "bench_fine.py")
-        bench = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(bench)
-    finally:
-        sys.path.remove(str(eval_dir))
+    bench = load_eval("bench_fine")
     pose, query, window, grid = scene
     loc = Localizer(resolve("fast")[1])
     cand = Candidate(grid.cell_of(pose.xy), 1.0, pose=pose)

@@ -1,27 +1,17 @@
 """eval/_common.py: the benchmarks' table writer, sample recipe, pool and header."""
 from __future__ import annotations
 
-import importlib.util
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _eval_modules import load_eval
 
 REPO = Path(__file__).resolve().parents[1]
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location("_common", REPO / "eval" / "_common.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("_common", mod)
-    spec.loader.exec_module(mod)
-    return sys.modules["_common"]
-
-
-C = _load()
+C = load_eval("_common")
 
 
 # --- table writer ---------------------------------------------------------------------------
@@ -166,9 +156,7 @@ def test_header_contents():
 
 
 def test_bench_speed_output_changes_count_a_score_that_turned_finite():
-    spec = importlib.util.spec_from_file_location("bench_speed_for_test", REPO / "eval" / "bench_speed.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_eval("bench_speed")
     rec = {"cells": [0.5, -np.inf, 0.2], "margin": 0.1, "p_2m": 0.9, "confidence": 0.4, "level0": 0.6}
     same = {**rec, "id": "a"}
     moved = {**rec, "id": "b", "cells": [0.5, 0.3, 0.2005], "level0": 0.61}

@@ -1,10 +1,6 @@
 """eval/_fourier_key.py: the 2-D Fourier place key of the offline gate in eval/place_ceiling.py."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 
 from bevclassic.geometry import EgoFrame, Pose2D
@@ -13,20 +9,10 @@ from bevclassic.retrieval import _features as F
 from bevclassic.retrieval import places as P
 from bevclassic.retrieval.pyramid import PyramidRetriever
 
+from _eval_modules import load_eval
 from test_retrieval import toy_town
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("_fourier_key", REPO / "eval" / "_fourier_key.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("_fourier_key", mod)
-    spec.loader.exec_module(mod)
-    return sys.modules["_fourier_key"]
-
-
-FK = _load()
+FK = load_eval("_fourier_key")
 OPTS = {"nfft": 32, "bands": [1.5, 3, 4.5, 6.5, 9, 12, 16.5], "harmonics": [0, 2, 4], "taper_m": 50.0,
         "mark_taper_m": 26.0, "log": False}
 

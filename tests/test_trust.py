@@ -71,13 +71,9 @@ def test_table_records_a_fit_that_reproduces():
 @pytest.mark.parametrize("family", ["fast", "lidar"])
 def test_committed_table_is_the_fit_of_its_committed_rows(family):
     """eval/fit_p2m.py's model selection on the rows written beside the table gives the table."""
-    import importlib.util
-    from pathlib import Path
+    from _eval_modules import load_eval
 
-    spec = importlib.util.spec_from_file_location(
-        "fit_p2m", Path(__file__).resolve().parents[1] / "eval" / "fit_p2m.py")
-    fit = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fit)
+    fit = load_eval("fit_p2m")
     rows = json.loads((integrity.CALIBRATION_DIR / f"{family}_features.json").read_text())
     X, err = np.array(rows["rows"]), np.array(rows["errors_m"])
     committed = _model(family)
