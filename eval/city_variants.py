@@ -111,28 +111,30 @@ def run_town(path: Path, n: int, variants: dict[str, dict],
     views: dict = {}
     rows: dict[str, list[dict]] = {k: [] for k in variants}
     names = list(variants)
-    loaded = {p: m["localizer"].load_inputs(data[p][0], data[p][1][0]) for p, m in mods.items()}
-    for name in names:  # the untimed warm-up query (see the module docstring)
+
+    def setup(name: str, qi: int):
+        """Variant ``name``'s sample ``qi``, its inputs and what it is searched in: (sample, inputs,
+        history, grid, window, index view); a view is made once per grid."""
         ds, samples, full = data[package[name]]
-        grid, window = (ds.grid(samples[0]), None) if name.startswith("window") else (whole, full)
-        window = full.crop(grid.window) if window is None else window
-        views[(name, grid)] = locs[name].retriever.view(index_of[name], grid)
+        s = samples[qi]
         inputs, history = loaded[package[name]]
-        locs[name].localize(inputs, window, grid, index=views[(name, grid)], history=history)
+        grid, window = (ds.grid(s), None) if name.startswith("window") else (whole, full)
+        window = full.crop(grid.window) if window is None else window
+        if (name, grid) not in views:
+            views[(name, grid)] = locs[name].retriever.view(index_of[name], grid)
+        return s, inputs, history, grid, window, views[(name, grid)]
+
     for qi in range(len(samples)):
         loaded = {p: m["localizer"].load_inputs(data[p][0], data[p][1][qi]) for p, m in mods.items()}
+        if qi == 0:
+            for name in names:  # the untimed warm-up query (see the module docstring)
+                _, inputs, history, grid, window, view = setup(name, 0)
+                locs[name].localize(inputs, window, grid, index=view, history=history)
         for name in names[qi % len(names):] + names[:qi % len(names)]:
-            ds, samples, full = data[package[name]]
-            s = samples[qi]
-            inputs, history = loaded[package[name]]
+            s, inputs, history, grid, window, view = setup(name, qi)
             loc = locs[name]
-            grid, window = (ds.grid(s), None) if name.startswith("window") else (whole, full)
-            window = full.crop(grid.window) if window is None else window
-            key = (name, grid)
-            if key not in views:
-                views[key] = loc.retriever.view(index_of[name], grid)
             t = time.process_time()
-            r = loc.localize(inputs, window, grid, index=views[key], history=history)
+            r = loc.localize(inputs, window, grid, index=view, history=history)
             dt = time.process_time() - t
             err = math.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) if r.ok and r.pose is not None else math.inf
             pose = (r.pose.x, r.pose.y, r.pose.yaw) if r.ok and r.pose is not None else None
