@@ -49,6 +49,8 @@ def test_whole_map_view_warms_the_maps_places_and_a_window_view_leaves_them():
     small = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=1.0))  # 0.04 km2: no places
     assert small.view(map_index, window).places is None
     assert not map_index.places._cache
+    part = r.view(map_index, window).places  # a window's own subset: built as its queries need it
+    assert part is not map_index.places and not part._cache and not map_index.places._cache
     whole = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
     view = r.view(map_index, whole)
     assert view.places is map_index.places  # the map's own places, warmed once for every view

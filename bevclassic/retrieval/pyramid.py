@@ -516,9 +516,12 @@ class PyramidRetriever:
                                  int(math.ceil(cfg.final_search_m / cfg.final_resolution)) + 1)
         x0, y0, x1, y1 = grid.window
         use_places = 0 <= cfg.place_search_min_km2 <= (x1 - x0) * (y1 - y0) / 1e6
-        # the place search's caches are built with the view (a whole map's view is the map's own
-        # places: once per map), not in its first query; windows that never search places skip them
-        places = map_index.places.inside(grid.window).warm() if use_places else None
+        # a whole map's view searches the map's own places: their caches are built with it (once per
+        # map), not in its first query. A window's subset is a new index per window, which builds
+        # only what its queries use, as they go; windows that never search places skip them
+        places = map_index.places.inside(grid.window) if use_places else None
+        if places is map_index.places:
+            places.warm()
         return PyramidIndex.build(grid, map_index.channels, coarse_channels, coarse.frame, coarse.pad, fine, final,
                                   places=places)
 
