@@ -319,14 +319,18 @@ class PyramidRetriever:
         place_harmonics: int = 2
         place_stride_m: float = 8.0
         #: the ``place_candidates`` places nearest in descriptor space, one per
-        #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below)
-        place_candidates: int = 800
+        #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below).
+        #: The rescore reaches ~60 of them and an unsure query's second pass the deeper shortlist's
+        #: (``place_second_candidates``), so 500 find what 800 did at 0.94x the time
+        #: (eval/results/city_scale_notes.md, "Session 14, lead")
+        place_candidates: int = 500
         place_separation_m: float = 24.0
         place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
         #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 2000 of a
-        #: 25 km^2 map's ~390,000 shortlist 716-800 of the 800 places 20,000 do and kept every R@1m
-        #: outcome of the tuning towns, 1000 did not (eval/results/city_scale_notes.md)
+        #: 25 km^2 map's ~390,000 shortlisted 716-800 of the 800 places 20,000 do and kept every R@1m
+        #: outcome of the tuning towns, 1000 did not (eval/results/city_scale_notes.md, with 800
+        #: candidates)
         place_phase_weight: float = option(0.5, ge=0.0)
         place_phase_pool: int = option(2000, ge=1)
         #: each place is correlated only at the ``place_headings`` best headings of its
