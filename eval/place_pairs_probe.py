@@ -14,6 +14,9 @@ of ``fast``) with the place search's steps recorded, and prints per query:
 - ``resc``: its rank after the rescore (``max_pairs`` best are refined),
 - the final error and, from ``--ref`` (a ``city_variants.py --json`` file), the window's.
 
+Every step is the first pass's: an unsure query's second pass (``place_second_pairs``) filters and
+rescores a deeper shortlist too, and ``2nd`` marks the queries that took it.
+
 and a table of where the queries the window finds and the place search misses were lost.
 ``--json`` also keeps, per query, every shortlisted place's best 4 m score, descriptor distance
 and hit (``place_*``) and every rescored pair's 2 m score, hit and its place's distance
@@ -69,18 +72,21 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
 
     def lmf_rec(templates, coarse, corners, span, headings=None, run=1):
         vol = lmf(templates, coarse, corners, span, headings, run=run)
-        rec.update(corners=np.asarray(corners).reshape(-1, 2), span=span, best=vol.max(1).reshape(len(vol), -1))
+        if "best" not in rec:  # the first pass's (a second pass filters a deeper shortlist again)
+            rec.update(corners=np.asarray(corners).reshape(-1, 2), span=span, best=vol.max(1).reshape(len(vol), -1))
         return vol
 
     def best_rec(self, q, k, block_m, **kw):
         out = best(self, q, k, block_m, **{**kw, "with_distances": True})
-        # the shortlist's own distances (magnitudes plus the phase term), for --json
-        rec.update(shortlist=out[0], xy=self.xy[out[0]], dd=out[1])
+        # the shortlist's own distances (magnitudes plus the phase term), for --json; the first pass's
+        if "xy" not in rec:
+            rec.update(shortlist=out[0], xy=self.xy[out[0]], dd=out[1])
         return out if kw.get("with_distances") else out[0]
 
     def rescore_rec(self, qf, index, pc, pairs, *a, **kw):
         out = rescore(self, qf, index, pc, pairs, *a, **kw)
-        rec.update(pc=pc, sent=list(pairs), rescored=list(out))
+        if "pc" not in rec:  # the first pass's
+            rec.update(pc=pc, sent=list(pairs), rescored=list(out))
         return out
 
     P.local_matched_filter, P.PlaceIndex.best, PY.PyramidRetriever._rescore_pairs = lmf_rec, best_rec, rescore_rec
@@ -94,7 +100,8 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
             dt = time.process_time() - t
             err = math.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) if r.ok and r.pose is not None else math.inf
             row = {"id": s.id, "err": err, "s": dt, "p_2m": float(r.p_2m), "desc": math.inf, "coarse": math.inf,
-                   "cut": 0, "sent": math.inf, "resc": math.inf, "n_sent": 0}
+                   "cut": 0, "sent": math.inf, "resc": math.inf, "n_sent": 0,
+                   "second": r.retrieval is not None and "place_second_pass" in r.retrieval.debug}
             truth = np.array([s.pose.x, s.pose.y])
             if "xy" in rec:
                 near = np.flatnonzero(np.hypot(*(rec["xy"] - truth).T) <= near_m)
@@ -218,14 +225,16 @@ def main(argv=None) -> int:
         rows = run_town(d, n, options, a.near_m, a.pair_m, a.pair_deg)
         win = {x["id"]: x["err"] for x in ref.get(spec, {}).get("window", [])}
         print(f"town seed {seed}, {side} m, {n} queries: R@1m {sum(r['err'] <= 1 for r in rows)}")
-        print("  id              err(m)  win(m)   desc  coarse (desc) cut  sent/n   resc   stage")
+        print("  id              err(m)  win(m)   desc  coarse (desc) cut  sent/n   resc   stage (of the first pass; 2nd: "
+              "a second pass ran)")
         for r in rows:
             r["win"] = win.get(r["id"], math.nan)
             st = stage(r, cfg.place_candidates, cfg.max_pairs)
             r["stage"] = st
             if st != "found":
                 print(f"  {r['id']:15s} {r['err']:7.1f} {r['win']:7.1f} {r['desc']:6} {r['coarse']:6} "
-                      f"({r.get('coarse_desc', '-')}) {r['cut']:4} {r['sent']:4}/{r['n_sent']:<4} {r['resc']:5}   {st}")
+                      f"({r.get('coarse_desc', '-')}) {r['cut']:4} {r['sent']:4}/{r['n_sent']:<4} {r['resc']:5}   {st}"
+                      f"{' 2nd' if r['second'] else ''}")
             if st != "found" and r["win"] <= 1.0:
                 lost.setdefault(st, []).append(r["id"])
         everything[spec] = rows
