@@ -468,6 +468,15 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
                            plots=plots, wall_s=wall, workers=workers, new=len(todo))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
+    # a sample that raised scores as a miss like a decline: without a word, a broken option or file
+    # reads as a bad localizer (every sample 0 %)
+    errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
+    if errors:
+        first = errors[0]
+        line = f" (predictions.jsonl:{first.source[1]})" if first.source else ""
+        tell(f"{len(errors)} of {len(samples)} sample(s) ended in an error, not a decline: they score as misses "
+             f"and are re-tried when this command runs again; first: {first.id}{line}: "
+             f"{' '.join(str(first.extra.get('reason', ''))[len(ERROR_PREFIX):].split())[:300]}")
     want = cfg.get("frames", 1)
     fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < want}
     if fewer:

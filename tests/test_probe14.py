@@ -1,0 +1,29 @@
+"""Session 14's probe (eval/results/probe14_notes.md): each test is one defect a demanding user
+met, asserting what they now see (the message naming the file / line / key, or the right files)."""
+from __future__ import annotations
+
+import json
+
+from bevclassic.cli import main
+from test_pipeline import make_planted_dataset
+from test_runs import PLANTED_SET
+
+
+def _planted(tmp_path, n=8):
+    ds = tmp_path / "ds"
+    make_planted_dataset(ds, n=n, seed=3)
+    return ds
+
+
+# --- eval says when samples crashed -----------------------------------------------------------
+def test_eval_says_how_many_samples_ended_in_an_error_and_names_the_first(tmp_path, capsys):
+    ds = _planted(tmp_path)
+    (ds / "queries" / "s001.png").unlink()  # that sample raises (its query file is missing)
+    out = tmp_path / "run"
+    assert main(["eval", str(ds), "--out", str(out), "--quiet", "--no-plots", *PLANTED_SET]) == 0
+    err = capsys.readouterr().err
+    line = next(i for i, t in enumerate((out / "predictions.jsonl").read_text().splitlines(), 1)
+                if json.loads(t)["id"] == "s001")
+    assert "1 of 8 sample(s) ended in an error, not a decline" in err
+    assert f"first: s001 (predictions.jsonl:{line}): " in err and "s001.png" in err
+    assert "re-tried when this command runs again" in err
