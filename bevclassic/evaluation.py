@@ -627,6 +627,11 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
         from .plots import write_plots
 
         pictures = write_plots(out, per_sample, preds)
+    from .plots import PLOT_FILES
+
+    for name in PLOT_FILES:  # an earlier call's plot (other samples; --no-plots now) would pass for this run's
+        if out / name not in pictures:
+            (out / name).unlink(missing_ok=True)
     files.append(write_report(out / REPORT_FILE, metrics, config=config, label=label,
                               dataset=str(ds.root), pictures=[p.name for p in pictures]))
     return files + pictures

@@ -257,6 +257,12 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
     return _save(fig, path)
 
 
+#: every file :func:`write_plots` may write (a run folder's plots that this call did not write are
+#: an earlier call's, of other predictions: the eval removes them)
+PLOT_FILES = ("error_cdf.png", "error_hist.png", "robustness.png", "score_heatmaps.png", "reliability.png",
+              "coverage_precision.png", "hypotheses.png")
+
+
 def write_plots(out: str | Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction]) -> list[Path]:
     """Write every plot into ``out``; returns the written paths."""
     out = Path(out)

@@ -76,7 +76,7 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
                      f"{pct(r['2'])} | {pct(r['5'])} | {pct(r['10'])} | "
                      f"{pct(s['heading_recall_deg']['5'])} | {_num(s['median_error_m'], ' m')} |")
     if o.get("integrity"):
-        lines += ["", *_integrity_lines(metrics)]
+        lines += ["", *_integrity_lines(metrics, pictures)]
     t = metrics.get("timing") or {}
     if t:
         lines += ["", "## Time", "",
@@ -97,9 +97,12 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
     return "\n".join(lines) + "\n"
 
 
-def _integrity_lines(metrics: Mapping) -> list[str]:
+def _integrity_lines(metrics: Mapping, pictures: Sequence[str] = ()) -> list[str]:
     """The integrity section: how far the written p_2m can be trusted, per split."""
     from .metrics import P_THRESHOLDS
+
+    shown = [f"`{p}`" for p in ("reliability.png", "coverage_precision.png", "hypotheses.png") if p in pictures]
+    plots = f" Plots: {', '.join(shown)}." if shown else ""  # only those written (none with --no-plots)
 
     ts = [f"{t:g}" for t in P_THRESHOLDS]
     head = ("| split | n with p_2m | ECE | Brier | "
@@ -108,8 +111,7 @@ def _integrity_lines(metrics: Mapping) -> list[str]:
              "p_2m is the localizer's probability that its pose is within 2 m of the truth. ECE: "
              "expected calibration error over 10 bins (0 = perfectly calibrated); coverage: fraction "
              "of all samples with p_2m >= t; precision: fraction of those within 2 m; sure and "
-             "wrong: p_2m >= 0.9 and more than 10 m off. Plots: `reliability.png`, "
-             "`coverage_precision.png`, `hypotheses.png`.", "", head,
+             "wrong: p_2m >= 0.9 and more than 10 m off." + plots, "", head,
              "|" + "---|" * (head.count("|") - 1)]
     for name in ("day", "night", "rain", "overall"):
         it = metrics["splits"][name].get("integrity")

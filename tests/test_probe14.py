@@ -27,3 +27,21 @@ def test_eval_says_how_many_samples_ended_in_an_error_and_names_the_first(tmp_pa
     assert "1 of 8 sample(s) ended in an error, not a decline" in err
     assert f"first: s001 (predictions.jsonl:{line}): " in err and "s001.png" in err
     assert "re-tried when this command runs again" in err
+
+
+# --- plots of an earlier call do not pass for this one's -----------------------------------------
+def test_a_resume_without_plots_removes_the_earlier_calls_plots_and_the_report_names_none(tmp_path):
+    from bevclassic import evaluation as E
+    from test_pipeline import TEST_CONFIG
+
+    ds = _planted(tmp_path)
+    out = tmp_path / "run"
+    run = E.evaluate(ds, out, TEST_CONFIG, limit=2)  # plots of 2 samples
+    drawn = [p.name for p in run.files if p.suffix == ".png"]
+    assert "error_cdf.png" in drawn and "reliability.png" in drawn
+    E.evaluate(ds, out, TEST_CONFIG, plots=False)  # all 8, no plots: the 2-sample pictures must go
+    assert sorted(p.name for p in out.glob("*.png")) == []
+    report = (out / "report.md").read_text()
+    assert ".png" not in report
+    E.evaluate(ds, out, TEST_CONFIG)  # plots again: written and named
+    assert (out / "reliability.png").is_file() and "`reliability.png`" in (out / "report.md").read_text()
