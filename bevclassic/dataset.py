@@ -366,6 +366,9 @@ class Dataset:
         self.samples: list[Sample] = []
         seen: dict[str, int] = {}
         path = self.root / "samples.jsonl"
+        if not path.exists() and (self.root / PARTIAL_SAMPLES).exists():
+            raise DatasetError(f"file not found; {PARTIAL_SAMPLES} is there: the command that wrote this dataset "
+                               "did not finish (interrupted?); run it again (with --overwrite)", file=path)
         for line, obj in read_jsonl(path):
             s = Sample.from_dict(obj, file=path, line=line)
             if s.id in seen:
@@ -762,8 +765,15 @@ def _sensor_files(sensors: Mapping) -> list[tuple[str, str]]:
 
 
 # --- writer ----------------------------------------------------------------------------
+#: samples.jsonl while a DatasetWriter writes it: renamed when the writer closes without an error,
+#: so that a build killed halfway leaves no dataset that validates with part of its samples
+PARTIAL_SAMPLES = "samples.jsonl.part"
+
+
 class DatasetWriter:
-    """Write a dataset in format v1, one sample line at a time (flushed as it goes).
+    """Write a dataset in format v1, one sample line at a time (flushed as it goes, into
+    ``samples.jsonl.part``, which becomes ``samples.jsonl`` when the writer closes; left as it
+    is when the ``with`` block raises, e.g. on Ctrl-C).
 
     Examples
     --------
@@ -782,8 +792,11 @@ class DatasetWriter:
         head = self.header.to_dict()
         if allow_outside_paths:  # e.g. sensor files symlinked into the source data, not copied
             head["allow_outside_paths"] = True
+        # an old samples.jsonl goes first: beside maps and queries being rewritten it would be read
+        # as a finished dataset if this build stops halfway
+        (self.root / "samples.jsonl").unlink(missing_ok=True)
         (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
-        self._f = open(self.root / "samples.jsonl", "w", encoding="utf-8")
+        self._f = open(self.root / PARTIAL_SAMPLES, "w", encoding="utf-8")
         self._ids: set[str] = set()
 
     @staticmethod
@@ -795,6 +808,9 @@ class DatasetWriter:
             return
         if (root / "samples.jsonl").exists():
             raise FileExistsError(f"{root} already holds a dataset; pass overwrite=True to replace it")
+        if (root / PARTIAL_SAMPLES).exists():
+            raise FileExistsError(f"{root} holds a dataset whose writing did not finish ({PARTIAL_SAMPLES}); "
+                                  "pass overwrite=True to replace it")
         entries = sorted(p.name for p in root.iterdir())
         if entries:
             raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "
@@ -834,14 +850,19 @@ class DatasetWriter:
         self._f.flush()
 
     def close(self) -> None:
+        """Finish the dataset: ``samples.jsonl`` appears (complete) only now."""
         if not self._f.closed:
             self._f.close()
+            os.replace(self.root / PARTIAL_SAMPLES, self.root / "samples.jsonl")
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        elif not self._f.closed:  # unfinished: stays samples.jsonl.part, which no reader takes
+            self._f.close()
 
 
 # --- predictions -----------------------------------------------------------------------

@@ -45,3 +45,36 @@ def test_a_resume_without_plots_removes_the_earlier_calls_plots_and_the_report_n
     assert ".png" not in report
     E.evaluate(ds, out, TEST_CONFIG)  # plots again: written and named
     assert (out / "reliability.png").is_file() and "`reliability.png`" in (out / "report.md").read_text()
+
+
+# --- a dataset build stopped halfway leaves no dataset that reads as finished ----------------------
+def test_an_interrupted_dataset_build_leaves_no_samples_jsonl_and_says_so(tmp_path):
+    import pytest
+
+    from bevclassic.dataset import Dataset, validate_dataset
+    from bevclassic.errors import DatasetError
+    from bevclassic.synth import write_dataset
+
+    root = tmp_path / "town"
+    write_dataset(root, seed=31, samples=3, town_size_m=800.0)
+    assert len(Dataset(root)) == 3
+
+    def stop_after_two(_n, seen=[]):  # noqa: B006 - the count of samples written so far
+        seen.append(1)
+        if len(seen) == 2:
+            raise KeyboardInterrupt  # Ctrl-C (or a kill) halfway through rebuilding it
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(root, seed=32, samples=5, town_size_m=800.0, overwrite=True,
+                      progress=stop_after_two)
+    # before: samples.jsonl held the 2 new samples, validated, and eval scored 2 of 5 (the old file was
+    # truncated first); synth.json said 5
+    assert not (root / "samples.jsonl").exists()
+    with pytest.raises(DatasetError, match=r"samples\.jsonl: file not found; samples\.jsonl\.part is there: "
+                                           r"the command that wrote this dataset did not finish"):
+        Dataset(root)
+    _, errors, _ = validate_dataset(root)
+    assert errors and "did not finish" in str(errors[0])
+    with pytest.raises(FileExistsError, match=r"writing did not finish \(samples\.jsonl\.part\)"):
+        write_dataset(root, seed=32, samples=5, town_size_m=800.0)
+    write_dataset(root, seed=32, samples=5, town_size_m=800.0, overwrite=True)
+    assert len(Dataset(root)) == 5 and not (root / "samples.jsonl.part").exists()
