@@ -765,6 +765,15 @@ def _sensor_files(sensors: Mapping) -> list[tuple[str, str]]:
 
 
 # --- writer ----------------------------------------------------------------------------
+def plain_file_name(name: str, what: str) -> str:
+    """``name`` if it is one file name: with a '/' or '..' a writer's maps/NAME.png would land outside
+    maps/ (or the dataset: ``--name ../../x``), over someone's files, in a dataset its reader refuses."""
+    if (not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name
+            or "\0" in name):
+        raise ValueError(f"{what} {name!r} must be a plain file name (no '/', '\\' or '..')")
+    return name
+
+
 #: samples.jsonl while a DatasetWriter writes it: renamed when the writer closes without an error,
 #: so that a build killed halfway leaves no dataset that validates with part of its samples
 PARTIAL_SAMPLES = "samples.jsonl.part"
@@ -818,6 +827,7 @@ class DatasetWriter:
 
     def add_map(self, name: str, raster: MapRaster) -> str:
         """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""
+        plain_file_name(name, "map name")
         if tuple(raster.classes) != self.header.classes:
             raster = raster.with_classes(self.header.classes)
         rel = f"maps/{name}.png"
@@ -828,6 +838,7 @@ class DatasetWriter:
 
     def write_query(self, name: str, query: BEVRaster, *, write_valid: bool | None = None) -> tuple[str, str | None]:
         """Write queries/<name>.png (+ queries/<name>_valid.png when some pixels are unknown)."""
+        plain_file_name(name, "query name")
         if tuple(query.classes) != self.header.classes:
             query = query.with_classes(self.header.classes)
         rel = f"queries/{name}.png"

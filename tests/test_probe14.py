@@ -78,3 +78,28 @@ def test_an_interrupted_dataset_build_leaves_no_samples_jsonl_and_says_so(tmp_pa
         write_dataset(root, seed=32, samples=5, town_size_m=800.0)
     write_dataset(root, seed=32, samples=5, town_size_m=800.0, overwrite=True)
     assert len(Dataset(root)) == 5 and not (root / "samples.jsonl.part").exists()
+
+
+# --- a name with '/' or '..' never writes outside the dataset ------------------------------------
+def test_from_map_name_with_dot_dot_is_refused_before_anything_is_written(tmp_path, capsys):
+    import pytest
+
+    from bevclassic.dataset import DatasetWriter
+    from bevclassic.raster import MapRaster
+
+    gj = tmp_path / "sq.geojson"
+    gj.write_text(json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {"layer": "drivable_area"},
+        "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [800, 0], [800, 800], [0, 800], [0, 0]], [[10, 10], [10, 790], [790, 790], [790, 10], [10, 10]]]}}]}))
+    out = tmp_path / "a" / "b" / "ds"
+    # before: maps/../../../outside.png = tmp_path/a/outside.png (and its queries) written outside --out,
+    # in a dataset its own validate refused ("leads outside the dataset folder")
+    assert main(["dataset", "from-map", str(gj), "--samples", "1", "--out", str(out),
+                 "--name", "../../../outside"]) == 2
+    assert "--name '../../../outside' must be a plain file name" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["sq.geojson"]
+    with DatasetWriter(tmp_path / "w") as w:
+        with pytest.raises(ValueError, match=r"query name 'x/y' must be a plain file name"):
+            w.write_query("x/y", None)
+        with pytest.raises(ValueError, match=r"map name '\.\.' must be a plain file name"):
+            w.add_map("..", MapRaster.__new__(MapRaster))

@@ -83,6 +83,14 @@ def run(args) -> int:
             if args.samples < 1:
                 print("bevclassic dataset from-map: error: --samples must be >= 1", file=sys.stderr)
                 return 2
+            if args.name is not None:  # before the map is read and rendered
+                from ..dataset import plain_file_name
+
+                try:
+                    plain_file_name(args.name, "--name")
+                except ValueError as e:
+                    print(f"bevclassic dataset from-map: error: {e}", file=sys.stderr)
+                    return 2
             vmap = read_vector_map(args.map, args.format)
             if vmap.repairs:
                 print(f"{len(vmap.repairs)} geometry repair(s) in {args.map} (see from_map.json)", file=sys.stderr)
