@@ -103,3 +103,25 @@ def test_from_map_name_with_dot_dot_is_refused_before_anything_is_written(tmp_pa
             w.write_query("x/y", None)
         with pytest.raises(ValueError, match=r"map name '\.\.' must be a plain file name"):
             w.add_map("..", MapRaster.__new__(MapRaster))
+
+
+# --- index --out: a folder where a file is meant (and the reverse) is said before building ------
+def test_index_out_folder_or_file_mismatch_is_refused_before_building(tmp_path, capsys):
+    ds = _planted(tmp_path, n=2)
+    png = ds / "maps" / "town.png"
+    if not png.is_file():
+        png = next((ds / "maps").glob("*.png"))
+    folder = tmp_path / "indexes"
+    folder.mkdir()
+    # before: the index was built, then "error: Is a directory: .../indexes.j65ervh4.tmp"
+    assert main(["index", str(png), "--out", str(folder)]) == 2
+    assert f"--out {folder} is a folder; a single map's index is a file" in capsys.readouterr().err
+    # before: 'idx/' (a folder meant) wrote a file named idx
+    assert main(["index", str(png), "--out", str(tmp_path / "idx") + "/"]) == 2
+    assert "is a folder" in capsys.readouterr().err and not (tmp_path / "idx").exists()
+    afile = tmp_path / "notes.txt"
+    afile.write_text("mine")
+    # before: the first map's index was built, then "error: File exists: .../notes.txt"
+    assert main(["index", str(ds), "--out", str(afile)]) == 2
+    assert f"--out {afile} is a file; a dataset's indexes go into a folder" in capsys.readouterr().err
+    assert afile.read_text() == "mine"

@@ -48,6 +48,10 @@ def run(args) -> int:
 
         ds = Dataset(target)
         folder = Path(args.out) if args.out else MI.cache_dir(ds.root)
+        if folder.exists() and not folder.is_dir():  # said before building (minutes on a city map)
+            print(f"bevclassic index: error: --out {folder} is a file; a dataset's indexes go into a folder",
+                  file=sys.stderr)
+            return 2
         jobs = [(m, ds.path(m), MI.cache_file(folder, m, MI.index_key(ds.path(m), ds.classes, retriever)))
                 for m in dict.fromkeys(s.map for s in ds)]
         load = lambda m: ds.load_map(m)  # noqa: E731
@@ -55,6 +59,10 @@ def run(args) -> int:
     elif target.suffix.lower() == ".png":
         if not args.out:
             print("bevclassic index: error: --out FILE is required for a single map", file=sys.stderr)
+            return 2
+        if Path(args.out).is_dir() or args.out.endswith(("/", "\\")):  # Path() drops a trailing '/'
+            print(f"bevclassic index: error: --out {args.out} is a folder; a single map's index is a file "
+                  f"(e.g. --out {Path(args.out) / (target.stem + '.npz')})", file=sys.stderr)
             return 2
         from ..raster import CLASSES
 
