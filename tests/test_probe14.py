@@ -3,6 +3,9 @@ met, asserting what they now see (the message naming the file / line / key, or t
 from __future__ import annotations
 
 import json
+import re
+
+import pytest
 
 from bevclassic.cli import main
 from test_pipeline import make_planted_dataset
@@ -125,3 +128,39 @@ def test_index_out_folder_or_file_mismatch_is_refused_before_building(tmp_path, 
     assert main(["index", str(ds), "--out", str(afile)]) == 2
     assert f"--out {afile} is a file; a dataset's indexes go into a folder" in capsys.readouterr().err
     assert afile.read_text() == "mine"
+
+
+# --- options whose memory or time grew without limit are refused naming the key -------------------
+@pytest.mark.parametrize("setting, message", [
+    # before: 38 s and a 17 GB peak for one sample (a 6.7e8-value offset array)
+    ("aligner.options.seed_span_deg=1e9", r"aligner\[correlation\]: seed_span_deg must be in \[0, 180\]"),
+    # before: past a minute for one sample (3.6e8 headings at level 0)
+    ("aligner.options.heading_steps_deg=[1e-6,1,0.5]",
+     r"heading_steps_deg\[0\] = 1e-06 sweeps 360000000 headings at level 0, more than 3600"),
+    ("aligner.options.heading_steps_deg=[3,1e-4,0.5]", r"heading_steps_deg\[1\] = 0.0001 sweeps 30001 headings"),
+    # before: past a minute for one sample
+    ("aligner.options.blur_m=[1e6,0,0]", r"blur_m must be at most 50 m"),
+    # before: ~0.47 MB per rotation (2880: 1.5 GB, 46 s on one 800 m town sample; 1e5 would need ~47 GB)
+    ("retriever.options.rotations=100000", r"retriever\[correlation\]: rotations must be in \[4, 720\]"),
+])
+def test_unbounded_search_options_are_refused_naming_the_key(setting, message, tmp_path, capsys):
+    ds = _planted(tmp_path, n=1)
+    args = ["eval", str(ds), "--out", str(tmp_path / "run"), "--set", setting]
+    if setting.startswith("retriever.options.rotations"):
+        args += ["--preset", "accurate"]
+    assert main(args) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_bounds_keep_the_sweeps_in_use():
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    for name in ("fast", "accurate", "paper-orb", "lidar", "fusion"):
+        Localizer(resolve(name)[1])  # the presets pass
+    from bevclassic.config import parse_overrides
+
+    Localizer(resolve("fast", parse_overrides(["aligner.options.heading_steps_deg=[0.1,1,0.5]",
+                                               "aligner.options.seed_span_deg=180"]))[1])
+    Localizer(resolve("accurate", parse_overrides(["retriever.options.rotations=720"]))[1])

@@ -468,6 +468,12 @@ def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion
     return out
 
 
+#: most headings one level sweeps (0.1 deg over 360: ~0.3 GB on a 3 x 3 block of 50 m cells)
+MAX_HEADINGS_PER_LEVEL = 3600
+#: widest blur of a level, metres (1e6 ran past a minute per sample)
+MAX_BLUR_M = 50.0
+
+
 @register("aligner", "correlation")
 class CorrelationAligner:
     """Rotation sweep + masked multi-class NCC, coarse to fine, sub-pixel and sub-degree."""
@@ -549,6 +555,20 @@ class CorrelationAligner:
                 raise ValueError(f"blur_m needs {n} values >= 0 (one per level) or none")
             if any(r <= 0 for r in self.resolutions) or any(s <= 0 for s in self.heading_steps_deg):
                 raise ValueError("resolutions and heading steps must be positive")
+            # each level holds a surface per heading it sweeps: unbounded, memory is (seed_span_deg=1e9
+            # made a 6.7e8-value offset array, 17 GB peak, for the 120 headings of a 3 deg step)
+            if not 0.0 <= self.seed_span_deg <= 180.0:
+                raise ValueError(f"seed_span_deg must be in [0, 180] (180 sweeps every heading), got {self.seed_span_deg}")
+            steps = [float(s) for s in self.heading_steps_deg]
+            sweeps = [360.0 / steps[0]] + [2 * math.ceil(0.5 * p / s - 1e-9) + 1 for p, s in zip(steps, steps[1:])]
+            for li, n in enumerate(sweeps):
+                if n > MAX_HEADINGS_PER_LEVEL:
+                    raise ValueError(f"heading_steps_deg[{li}] = {steps[li]:g} sweeps {n:.0f} headings at level {li}, "
+                                     f"more than {MAX_HEADINGS_PER_LEVEL} (level 0 sweeps 360 / step, level i "
+                                     f"+-half of level i-1's step)")
+            if any(b > MAX_BLUR_M for b in self.blur_m):
+                raise ValueError(f"blur_m must be at most {MAX_BLUR_M:g} m (the query's radius: a wider blur erases "
+                                 f"it), got {list(self.blur_m)}")
             if self.shared_window_m < 0:
                 raise ValueError(f"shared_window_m must be >= 0, got {self.shared_window_m}")
             if not 0.0 <= self.seed_margin <= 1.0:

@@ -105,6 +105,10 @@ def build_candidates(entries, cell_scores: np.ndarray, *, max_candidates: int, d
     return Retrieval(cands, cell_scores, C.margin_of(cell_scores, cands[0].cell), True, "", debug)
 
 
+#: most headings of the exhaustive search (memory grows with each; see Config.__post_init__)
+MAX_ROTATIONS = 720
+
+
 @register("retriever", "correlation")
 class CorrelationRetriever:
     """Exhaustive rotation x translation masked NCC over the whole window (accuracy ceiling)."""
@@ -139,8 +143,10 @@ class CorrelationRetriever:
         rotation_chunk: int = 8
 
         def __post_init__(self):
-            if self.rotations < 4:
-                raise ValueError(f"rotations must be >= 4, got {self.rotations}")
+            # the exhaustive search keeps a window-sized surface per heading (~0.47 MB each on a 500 m
+            # window: 2880 took 1.5 GB): 720 (0.5 deg, as the pyramid's coarse_rotations) bounds it
+            if not 4 <= self.rotations <= MAX_ROTATIONS:
+                raise ValueError(f"rotations must be in [4, {MAX_ROTATIONS}], got {self.rotations}")
             if not (self.resolution > 0 and self.radius_m > 0):
                 raise ValueError("resolution and radius_m must be positive")
             for name in ("max_candidates", "headings_per_candidate", "rotation_chunk", "supersample"):
