@@ -642,7 +642,12 @@ class Dataset:
                 raise DatasetError(f"the localizer's retriever works at {r:g} m pixels, finer than the query's "
                                    f"{res:g} m pixels ({png.name}); pick a retriever resolution that is a "
                                    f"whole multiple of {res:g} m", **where)
-            if abs(f - round(f)) > 1e-6 or h % round(f) or w % round(f):
+            if abs(f - round(f)) > 1e-6:  # no whole number of query pixels makes one of its pixels
+                raise DatasetError(f"query {png.name} is {w} x {h} px at {res:g} m/px; the localizer's retriever "
+                                   f"works at {r:g} m pixels, not a whole number of query pixels: each retriever "
+                                   f"resolution (divided by its supersample) must be a whole multiple of {res:g} m "
+                                   f"(e.g. {res * max(1, round(f)):g} m)", **where)
+            if h % round(f) or w % round(f):
                 raise DatasetError(f"query {png.name} is {w} x {h} px at {res:g} m/px ({w * res:g} m x "
                                    f"{h * res:g} m); the localizer's retriever block-averages it to "
                                    f"{r:g} m pixels, so each edge must be a whole multiple of {r:g} m "

@@ -186,4 +186,6 @@ def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
         return ()
     cfg = from_mapping(get("retriever", ret["name"]).cls.Config, ret.get("options") or {},
                        where=f"retriever[{ret['name']}]")
-    return tuple(sorted(set(_resolution_values(cfg))))
+    # ``supersample`` (pyramid, correlation) block-averages the query to resolution / supersample
+    ss = getattr(cfg, "supersample", 1)
+    return tuple(sorted({r / ss for r in _resolution_values(cfg)}))

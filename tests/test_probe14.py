@@ -164,3 +164,20 @@ def test_the_bounds_keep_the_sweeps_in_use():
     Localizer(resolve("fast", parse_overrides(["aligner.options.heading_steps_deg=[0.1,1,0.5]",
                                                "aligner.options.seed_span_deg=180"]))[1])
     Localizer(resolve("accurate", parse_overrides(["retriever.options.rotations=720"]))[1])
+
+
+# --- supersample is part of what the preflight checks ------------------------------------------
+def test_a_supersample_the_query_cannot_feed_stops_eval_before_any_sample(tmp_path, capsys):
+    from test_dataset import _hand_made
+
+    root = _hand_made(tmp_path / "ds")
+    out = tmp_path / "run"
+    # before: eval ran, every sample an error row "query resolution: 0.004 m/px is not a whole multiple
+    # of 0.5 m/px (_features.py:149)", exit 0
+    assert main(["eval", str(root), "--out", str(out), "--set", "retriever.options.supersample=3"]) == 1
+    err = capsys.readouterr().err
+    assert "samples.jsonl:1, key 'query'" in err and "at 0.5 m/px" in err
+    assert "works at 1.33333 m pixels, not a whole number of query pixels" in err and "supersample" in err
+    assert not (out / "predictions.jsonl").exists()
+    assert main(["validate", str(root), "--set", "retriever.options.supersample=1000"]) == 1
+    assert "works at 0.004 m pixels, finer than the query's 0.5 m pixels" in capsys.readouterr().err
