@@ -380,8 +380,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     label = label or "custom"
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
     Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
-    if limit is not None and limit < 0:
-        raise ConfigError(f"limit must be >= 0, got {limit}")
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
+        raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
     out = Path(out)

@@ -181,3 +181,16 @@ def test_a_supersample_the_query_cannot_feed_stops_eval_before_any_sample(tmp_pa
     assert not (out / "predictions.jsonl").exists()
     assert main(["validate", str(root), "--set", "retriever.options.supersample=1000"]) == 1
     assert "works at 0.004 m pixels, finer than the query's 0.5 m pixels" in capsys.readouterr().err
+
+
+def test_evaluate_limit_must_be_a_whole_number(tmp_path):
+    from bevclassic import evaluation as E
+    from bevclassic.errors import ConfigError
+    from test_pipeline import TEST_CONFIG
+
+    ds = _planted(tmp_path, n=2)
+    # before: 1.5 -> "TypeError: slice indices must be integers"; True ran one sample as limit=1
+    for bad in (1.5, True, "2", -1):
+        with pytest.raises(ConfigError, match=r"limit must be a whole number >= 0"):
+            E.evaluate(ds, tmp_path / "run", TEST_CONFIG, limit=bad, plots=False)
+    assert not (tmp_path / "run").exists()
