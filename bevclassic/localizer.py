@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Mapping, Sequence
 
 from . import integrity, registry
-from .config import from_mapping, to_mapping
+from .config import from_mapping, option, to_mapping
 from .dataset import Hypothesis
 from .errors import ConfigError
 from .geometry import Pose2D
@@ -98,9 +98,9 @@ class LocalizerConfig:
     segmenter: StageConfig = field(default_factory=_segmenter)
     retriever: StageConfig = field(default_factory=_retriever)
     aligner: StageConfig = field(default_factory=_aligner)
-    frames: int = 1
+    frames: int = option(1, ge=1)
     fuse: Literal["mean", "max"] = "mean"
-    top_k: int = 1
+    top_k: int = option(1, ge=1)
     top_k_margin: float = 1.0
     select: Literal["confidence", "ncc"] = "confidence"
     select_min_gain: float = 0.0

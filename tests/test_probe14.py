@@ -133,7 +133,7 @@ def test_index_out_folder_or_file_mismatch_is_refused_before_building(tmp_path, 
 # --- options whose memory or time grew without limit are refused naming the key -------------------
 @pytest.mark.parametrize("setting, message", [
     # before: 38 s and a 17 GB peak for one sample (a 6.7e8-value offset array)
-    ("aligner.options.seed_span_deg=1e9", r"aligner\[correlation\]: seed_span_deg must be in \[0, 180\]"),
+    ("aligner.options.seed_span_deg=1e9", r"aligner\[correlation\]\.seed_span_deg: 1000000000\.0 is out of range \(allowed: in \[0, 180\]\)"),
     # before: past a minute for one sample (3.6e8 headings at level 0)
     ("aligner.options.heading_steps_deg=[1e-6,1,0.5]",
      r"heading_steps_deg\[0\] = 1e-06 sweeps 360000000 headings at level 0, more than 3600"),
@@ -141,7 +141,7 @@ def test_index_out_folder_or_file_mismatch_is_refused_before_building(tmp_path, 
     # before: past a minute for one sample
     ("aligner.options.blur_m=[1e6,0,0]", r"blur_m must be at most 50 m"),
     # before: ~0.47 MB per rotation (2880: 1.5 GB, 46 s on one 800 m town sample; 1e5 would need ~47 GB)
-    ("retriever.options.rotations=100000", r"retriever\[correlation\]: rotations must be in \[4, 720\]"),
+    ("retriever.options.rotations=100000", r"retriever\[correlation\]\.rotations: 100000 is out of range \(allowed: in \[4, 720\]\)"),
 ])
 def test_unbounded_search_options_are_refused_naming_the_key(setting, message, tmp_path, capsys):
     ds = _planted(tmp_path, n=1)

@@ -56,6 +56,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..config import check_options, option
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
 from ..grid import SearchGrid
 from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
@@ -485,7 +486,7 @@ class CorrelationAligner:
         #: heading step of each level, degrees
         heading_steps_deg: tuple[float, ...] = (3.0, 1.0, 0.5)
         #: +- span swept around each heading seed at level 0 (when the candidate has seeds)
-        seed_span_deg: float = 9.0
+        seed_span_deg: float = option(9.0, ge=0.0, le=180.0)
         #: the best level-0 peak within this distance of the candidate's pose is refined to
         #: the last level whatever its rank (0 = no special treatment)
         seed_radius_m: float = 5.0
@@ -556,9 +557,9 @@ class CorrelationAligner:
             if any(r <= 0 for r in self.resolutions) or any(s <= 0 for s in self.heading_steps_deg):
                 raise ValueError("resolutions and heading steps must be positive")
             # each level holds a surface per heading it sweeps: unbounded, memory is (seed_span_deg=1e9
-            # made a 6.7e8-value offset array, 17 GB peak, for the 120 headings of a 3 deg step)
-            if not 0.0 <= self.seed_span_deg <= 180.0:
-                raise ValueError(f"seed_span_deg must be in [0, 180] (180 sweeps every heading), got {self.seed_span_deg}")
+            # made a 6.7e8-value offset array, 17 GB peak, for the 120 headings of a 3 deg step; 180
+            # sweeps every heading)
+            check_options(self, "aligner[correlation]")  # the option() ranges also for Config(...) built directly
             steps = [float(s) for s in self.heading_steps_deg]
             sweeps = [360.0 / steps[0]] + [2 * math.ceil(0.5 * p / s - 1e-9) + 1 for p, s in zip(steps, steps[1:])]
             for li, n in enumerate(sweeps):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import check_options, option
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -105,7 +106,8 @@ def build_candidates(entries, cell_scores: np.ndarray, *, max_candidates: int, d
     return Retrieval(cands, cell_scores, C.margin_of(cell_scores, cands[0].cell), True, "", debug)
 
 
-#: most headings of the exhaustive search (memory grows with each; see Config.__post_init__)
+#: most headings of the exhaustive search: it keeps a window-sized surface per heading (~0.47 MB
+#: each on a 500 m window: 2880 took 1.5 GB); 720 is 0.5 deg, as the pyramid's coarse_rotations
 MAX_ROTATIONS = 720
 
 
@@ -118,7 +120,7 @@ class CorrelationRetriever:
         #: metres per pixel of the correlation (a multiple of twice the query resolution)
         resolution: float = 2.0
         #: heading hypotheses over 360 degrees
-        rotations: int = 72
+        rotations: int = option(72, ge=4, le=MAX_ROTATIONS)
         #: channel -> weight; "a+b" is a union of classes, "edge:a" the softened boundary of a
         channels: dict[str, float] = field(default_factory=default_channels)
         #: Gaussian softening of boundary channels, metres
@@ -143,10 +145,7 @@ class CorrelationRetriever:
         rotation_chunk: int = 8
 
         def __post_init__(self):
-            # the exhaustive search keeps a window-sized surface per heading (~0.47 MB each on a 500 m
-            # window: 2880 took 1.5 GB): 720 (0.5 deg, as the pyramid's coarse_rotations) bounds it
-            if not 4 <= self.rotations <= MAX_ROTATIONS:
-                raise ValueError(f"rotations must be in [4, {MAX_ROTATIONS}], got {self.rotations}")
+            check_options(self, "retriever[correlation]")  # the option() ranges also for Config(...) built directly
             if not (self.resolution > 0 and self.radius_m > 0):
                 raise ValueError("resolution and radius_m must be positive")
             for name in ("max_candidates", "headings_per_candidate", "rotation_chunk", "supersample"):
