@@ -301,6 +301,9 @@ def score_files(dataset_dir: str | Path, predictions_path: str | Path, *,
     """Re-score a run from its files: ``bevclassic``-independent inputs only."""
     ds = Dataset(dataset_dir)
     preds = read_predictions(predictions_path)
+    if not preds and len(ds):  # an empty (or truncated to nothing) file would score as all misses
+        raise InputError(f"holds no prediction line: all {len(ds)} samples would score as misses",
+                         file=predictions_path)
     known = {s.id for s in ds}
     unknown = [p for k, p in preds.items() if k not in known]
     if unknown:  # predictions of another dataset would score as all misses

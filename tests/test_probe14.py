@@ -194,3 +194,17 @@ def test_evaluate_limit_must_be_a_whole_number(tmp_path):
         with pytest.raises(ConfigError, match=r"limit must be a whole number >= 0"):
             E.evaluate(ds, tmp_path / "run", TEST_CONFIG, limit=bad, plots=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_scoring_an_empty_predictions_file_is_an_error_not_all_misses(tmp_path):
+    from bevclassic.errors import InputError
+    from bevclassic.metrics import score_files
+    from test_dataset import _hand_made
+
+    root = _hand_made(tmp_path / "ds")
+    p = tmp_path / "predictions.jsonl"
+    for text in ("", "\n\n"):  # before: every metric 0, n_predicted 0, no word
+        p.write_text(text)
+        with pytest.raises(InputError, match=r"predictions\.jsonl: holds no prediction line: all 2 samples would "
+                                             r"score as misses"):
+            score_files(root, p)
