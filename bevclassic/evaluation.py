@@ -287,10 +287,16 @@ def _check_config(out: Path, record: dict) -> list[str]:
     if path.is_file():
         try:
             old = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError:
+            why = "" if isinstance(old, dict) else f"a JSON {type(old).__name__}, not an object"
+        except (ValueError, RecursionError) as e:  # torn, hand-edited, not text (UnicodeDecodeError)
+            old, why = None, f"not JSON: {type(e).__name__}"
+        if why:
             old = None
-        if not isinstance(old, dict):
-            old = None
+            pred = out / PREDICTIONS_FILE
+            if pred.is_file() and pred.stat().st_size:  # whose predictions are they? unknown: never mixed in
+                raise ConfigError(f"{path} cannot be read ({why}), so nothing tells which dataset and config "
+                                  f"wrote {pred.name}; resuming could mix results. Use a new --out folder (or "
+                                  f"delete {CONFIG_FILE} to take {pred.name} as this run's)")
         if old is not None and (old.get("localizer") != record["localizer"]
                                 or old.get("dataset") != record["dataset"]):
             raise ConfigError(f"{out} holds a run with a different dataset or localizer config "

@@ -208,3 +208,23 @@ def test_scoring_an_empty_predictions_file_is_an_error_not_all_misses(tmp_path):
         with pytest.raises(InputError, match=r"predictions\.jsonl: holds no prediction line: all 2 samples would "
                                              r"score as misses"):
             score_files(root, p)
+
+
+# --- a run folder whose config.json cannot be read is not resumed blind ---------------------------
+@pytest.mark.parametrize("text, why", [(b'{"preset": "fast", "locali', "not JSON: JSONDecodeError"),
+                                       (b"\xff\xfe\x00garbage", "not JSON: UnicodeDecodeError"),
+                                       (b"[]", "a JSON list, not an object")])
+def test_a_run_folder_with_an_unreadable_config_is_not_resumed_blind(tmp_path, capsys, text, why):
+    ds = _planted(tmp_path, n=3)
+    out = tmp_path / "run"
+    assert main(["eval", str(ds), "--out", str(out), "-q", "--no-plots", *PLANTED_SET]) == 0
+    before = (out / "predictions.jsonl").read_bytes()
+    (out / "config.json").write_bytes(text)  # hand-edited / damaged
+    capsys.readouterr()
+    # before: torn / a list: "0 localized now, 3 resumed" (the dataset and config check skipped, config.json
+    # rewritten); binary: a UnicodeDecodeError traceback
+    assert main(["eval", str(ds), "--out", str(out), "-q", "--no-plots", *PLANTED_SET]) != 0
+    err = capsys.readouterr().err
+    assert f"{out / 'config.json'} cannot be read ({why}), so nothing tells which dataset and config wrote " \
+           "predictions.jsonl; resuming could mix results" in err
+    assert (out / "predictions.jsonl").read_bytes() == before and (out / "config.json").read_bytes() == text
