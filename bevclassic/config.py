@@ -276,10 +276,12 @@ def load_config_json(path) -> Any:
     from pathlib import Path
 
     path = Path(path)
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
+    try:  # utf-8-sig: a byte-order mark is not an error (as in the dataset's own JSON files)
+        return json.loads(path.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a UTF-8 text file ({e.reason})") from None
     except RecursionError:
         raise ConfigError(f"{path}: JSON nested too deeply") from None
 

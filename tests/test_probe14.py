@@ -228,3 +228,25 @@ def test_a_run_folder_with_an_unreadable_config_is_not_resumed_blind(tmp_path, c
     assert f"{out / 'config.json'} cannot be read ({why}), so nothing tells which dataset and config wrote " \
            "predictions.jsonl; resuming could mix results" in err
     assert (out / "predictions.jsonl").read_bytes() == before and (out / "config.json").read_bytes() == text
+
+
+# --- settings files: not text is one line; a byte-order mark is no error ------------------------
+def test_preset_calibration_and_level_files_that_are_not_utf8_are_one_line(tmp_path, capsys):
+    ds = _planted(tmp_path, n=1)
+    bad = tmp_path / "bad.json"
+    bad.write_bytes(b"\xff\xfe\x00garbage")
+    out = str(tmp_path / "run")
+    # before: UnicodeDecodeError tracebacks (preset, calibration); synth: "invalid _level value: 'bad.json'"
+    assert main(["eval", str(ds), "--out", out, "--preset", str(bad)]) == 2
+    assert f"{bad}: not a UTF-8 text file (invalid start byte)" in capsys.readouterr().err
+    assert main(["eval", str(ds), "--out", out, "--set", f"calibration={bad}"]) == 2
+    assert f"{bad}: not a UTF-8 text file (invalid start byte)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["synth", "--out", str(tmp_path / "s"), "--level", str(bad)])
+    assert f"{bad}: not a UTF-8 text file (invalid start byte)" in capsys.readouterr().err
+    # before: "malformed JSON (Unexpected UTF-8 BOM ...)", while dataset.json with one is read
+    bom = tmp_path / "bom.json"
+    bom.write_bytes(b'\xef\xbb\xbf{"frames": 1}')
+    from bevclassic.presets import resolve
+
+    assert resolve(str(bom))[1]["frames"] == 1

@@ -52,9 +52,11 @@ def _level(text: str):
     if not path.is_file():
         raise argparse.ArgumentTypeError(f"{text!r} is neither a level ({', '.join(LEVELS)}) nor a JSON file")
     try:
-        d = json.loads(path.read_text(encoding="utf-8"))
+        d = json.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark is not an error
     except json.JSONDecodeError as e:
         raise argparse.ArgumentTypeError(f"{path}: malformed JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError as e:  # a ValueError: argparse would say only "invalid _level value"
+        raise argparse.ArgumentTypeError(f"{path}: not a UTF-8 text file ({e.reason})") from None
     except RecursionError:
         raise argparse.ArgumentTypeError(f"{path}: JSON nested too deeply") from None
     if not isinstance(d, dict):
