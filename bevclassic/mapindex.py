@@ -180,7 +180,8 @@ class MapIndexStore:
     """The map-level index of the most recent map (one at a time: memory stays at one map).
 
     ``get(dataset, map_rel, retriever)`` loads it from the cache folder, or builds it and
-    saves it there. A cached file that is stale or corrupt is rebuilt and replaced.
+    saves it there (unless the map serves one sample only: built in memory, never read again).
+    A cached file that is stale or corrupt is rebuilt and replaced.
     ``last`` records what happened on the most recent call: ``"memory"``, ``"loaded"``,
     ``"built"`` (saved) or ``"built-unsaved"``; ``build_s`` the seconds spent.
     """
@@ -191,6 +192,16 @@ class MapIndexStore:
         self.index: Any = None
         self.last = ""
         self.build_s = 0.0
+        self._counts: tuple[Any, dict[str, int]] | None = None  # (dataset, samples per map)
+
+    def _uses(self, dataset, map_rel: str) -> int:
+        """How many of ``dataset``'s samples use ``map_rel`` (counted once per dataset)."""
+        if self._counts is None or self._counts[0] is not dataset:
+            counts: dict[str, int] = {}
+            for s in getattr(dataset, "samples", ()):
+                counts[s.map] = counts.get(s.map, 0) + 1
+            self._counts = (dataset, counts)
+        return self._counts[1].get(map_rel, 2)  # unknown (no sample list): cached as before
 
     def get(self, dataset, map_rel: str, retriever, *, sample=None):
         import time
@@ -210,6 +221,12 @@ class MapIndexStore:
                 self.last = "loaded"
             except InputError:
                 index = None  # stale or corrupt: rebuilt and replaced below
+        if index is None and self._uses(dataset, map_rel) <= 1:
+            # a map of one sample (a 500 m crop per sample, the nuScenes builder's default) is indexed
+            # once and its file would be read by no one: saved, the cache grew by one index per sample
+            # (17 MB per 500 m crop: ~100 GB for nuScenes val's 6,019 samples), the disk without bound
+            index = build_index(retriever, dataset.load_map(map_rel, sample=sample))
+            self.last = "built-unsaved"
         if index is None:
             with _build_lock(path):
                 try:  # another process may have built it while this one waited

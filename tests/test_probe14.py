@@ -250,3 +250,30 @@ def test_preset_calibration_and_level_files_that_are_not_utf8_are_one_line(tmp_p
     from bevclassic.presets import resolve
 
     assert resolve(str(bom))[1]["frames"] == 1
+
+
+# --- the index cache does not grow by one file per sample ------------------------------------------
+def test_a_map_of_one_sample_is_indexed_in_memory_not_saved_to_the_cache(tmp_path):
+    import shutil
+
+    import cv2
+
+    from bevclassic import evaluation as E
+    from test_dataset import _hand_made
+
+    root = _hand_made(tmp_path / "ds")
+    shutil.copy(root / "maps" / "town.json", root / "maps" / "solo.json")  # s1 gets a map of its own
+    solo = cv2.imread(str(root / "maps" / "town.png"), cv2.IMREAD_UNCHANGED)
+    solo[300:320, 100:500] |= 1  # another road: other bytes, another index key
+    cv2.imwrite(str(root / "maps" / "solo.png"), solo)
+    lines = [json.loads(t) for t in (root / "samples.jsonl").read_text().splitlines()]
+    lines[1]["map"] = "maps/solo.png"
+    lines.append(dict(lines[0], id="s2"))  # town.png serves s0 and s2
+    (root / "samples.jsonl").write_text("".join(json.dumps(d) + "\n" for d in lines))
+    E.evaluate(root, tmp_path / "run", plots=False)
+    cached = sorted(p.name.split("-")[0] for p in (root / ".cache" / "index").glob("*.npz"))
+    # before: one file per map, also solo's (17 MB for a 500 m crop; a per-sample-map dataset grew its
+    # cache by one index per sample)
+    assert cached == ["town"]
+    preds = {json.loads(t)["id"]: json.loads(t) for t in (tmp_path / "run" / "predictions.jsonl").read_text().splitlines()}
+    assert set(preds) == {"s0", "s1", "s2"} and not any(p.get("reason", "").startswith("error") for p in preds.values())
