@@ -277,3 +277,24 @@ def test_a_map_of_one_sample_is_indexed_in_memory_not_saved_to_the_cache(tmp_pat
     assert cached == ["town"]
     preds = {json.loads(t)["id"]: json.loads(t) for t in (tmp_path / "run" / "predictions.jsonl").read_text().splitlines()}
     assert set(preds) == {"s0", "s1", "s2"} and not any(p.get("reason", "").startswith("error") for p in preds.values())
+
+
+# --- Argoverse 2 map points: numbers only ---------------------------------------------------------
+@pytest.mark.parametrize("value", ["5294.97", True, float("nan")])
+def test_av2_map_coordinates_must_be_finite_numbers_naming_the_point(tmp_path, capsys, value):
+    from bevclassic.errors import InputError
+    from bevclassic.vector.av2 import read_av2_map
+
+    lane = {"id": 7, "lane_type": "VEHICLE", "left_lane_mark_type": "NONE", "right_lane_mark_type": "NONE",
+            "left_lane_boundary": [{"x": value, "y": 10.0, "z": 0}, {"x": 50.0, "y": 10.0, "z": 0}],
+            "right_lane_boundary": [{"x": 0.0, "y": 6.0, "z": 0}, {"x": 50.0, "y": 6.0, "z": 0}]}
+    area = {"id": 1, "area_boundary": [{"x": 0, "y": 0, "z": 0}, {"x": 60, "y": 0, "z": 0},
+                                       {"x": 60, "y": 20, "z": 0}, {"x": 0, "y": 20, "z": 0}]}
+    p = tmp_path / "log_map_archive_x.json"
+    p.write_text(json.dumps({"drivable_areas": {"1": area}, "lane_segments": {"7": lane},
+                             "pedestrian_crossings": {}}))
+    # before: "5294.97" and true were read as numbers; a NaN on this unpainted lane reached its centre
+    # line (the lanes dataset from-map drives along), no word
+    with pytest.raises(InputError, match=r"log_map_archive_x\.json, key 'lane_segments\.7\.left_lane_boundary\[0\]': "
+                                         r"coordinates must be finite numbers"):
+        read_av2_map(p)

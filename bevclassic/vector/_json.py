@@ -1,6 +1,7 @@
 """Shared helpers of the JSON-based readers."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -30,9 +31,14 @@ def xy_list(points: Any, *, file, key: str) -> list[tuple[float, float]]:
         if isinstance(p, Mapping):
             if "x" not in p or "y" not in p:
                 raise InputError("point needs x and y", file=file, key=f"{key}[{i}]")
-            out.append((p["x"], p["y"]))
+            xy = (p["x"], p["y"])
         elif isinstance(p, (list, tuple)) and len(p) >= 2:
-            out.append((p[0], p[1]))
+            xy = (p[0], p[1])
         else:
             raise InputError(f"bad point {p!r}", file=file, key=f"{key}[{i}]")
+        # "5294.97" or true would be converted silently, and a NaN of a lane no one draws would reach
+        # its centre line (the poses a dataset builder drives along)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in xy):
+            raise InputError(f"coordinates must be finite numbers, got {list(xy)!r}", file=file, key=f"{key}[{i}]")
+        out.append((float(xy[0]), float(xy[1])))
     return out
