@@ -298,3 +298,17 @@ def test_av2_map_coordinates_must_be_finite_numbers_naming_the_point(tmp_path, c
     with pytest.raises(InputError, match=r"log_map_archive_x\.json, key 'lane_segments\.7\.left_lane_boundary\[0\]': "
                                          r"coordinates must be finite numbers"):
         read_av2_map(p)
+
+
+@pytest.mark.parametrize("value", ["12.5", False, float("inf")])
+def test_nuscenes_map_node_coordinates_must_be_finite_numbers(tmp_path, value):
+    from bevclassic.errors import InputError
+    from bevclassic.vector import read_vector_map
+    from test_vector import _nuscenes_json
+
+    p = _nuscenes_json(tmp_path)
+    d = json.loads(p.read_text())
+    d["node"][2]["x"] = value  # before: "12.5" and false were float()-ed silently
+    p.write_text(json.dumps(d))
+    with pytest.raises(InputError, match=r"singapore-test\.json, key 'node\[2\]': node coordinates must be finite numbers"):
+        read_vector_map(p, "nuscenes")

@@ -22,6 +22,11 @@ def require_key(d: Any, key: str, *, file, where: str) -> Any:
     return d[key]
 
 
+def finite_number(v: Any) -> bool:
+    """A JSON number that is a coordinate: not a string, not a boolean, not NaN or infinite."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def xy_list(points: Any, *, file, key: str) -> list[tuple[float, float]]:
     """``[{"x":..,"y":..}, ...]`` or ``[[x, y(, z)], ...]`` -> list of (x, y)."""
     if not isinstance(points, list):
@@ -38,7 +43,7 @@ def xy_list(points: Any, *, file, key: str) -> list[tuple[float, float]]:
             raise InputError(f"bad point {p!r}", file=file, key=f"{key}[{i}]")
         # "5294.97" or true would be converted silently, and a NaN of a lane no one draws would reach
         # its centre line (the poses a dataset builder drives along)
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in xy):
+        if not all(map(finite_number, xy)):
             raise InputError(f"coordinates must be finite numbers, got {list(xy)!r}", file=file, key=f"{key}[{i}]")
         out.append((float(xy[0]), float(xy[1])))
     return out

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ._json import load_json, require_key
+from ._json import finite_number, load_json, require_key
 from .model import VectorMap, make_area, make_line
 
 __all__ = ["read_nuscenes_map", "NUSCENES_LAYERS"]
@@ -62,9 +62,13 @@ def read_nuscenes_map(path: str | Path, *, layers: tuple[str, ...] = tuple(NUSCE
     nodes = {}
     for i, n in enumerate(require_key(d, "node", file=path, where="")):
         try:
-            nodes[n["token"]] = (float(n["x"]), float(n["y"]))
+            xy = (n["x"], n["y"])
+            nodes[n["token"]] = (float(xy[0]), float(xy[1]))
         except (KeyError, TypeError, ValueError):
             raise InputError("node needs token, x, y", file=path, key=f"node[{i}]") from None
+        if not all(map(finite_number, xy)):  # "12.5" / true were converted silently
+            raise InputError(f"node coordinates must be finite numbers, got {list(xy)!r}", file=path,
+                             key=f"node[{i}]")
     lines = {ln.get("token"): ln for ln in d.get("line", []) if isinstance(ln, dict)}
     polygons = {p.get("token"): p for p in d.get("polygon", []) if isinstance(p, dict)}
 
