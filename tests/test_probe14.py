@@ -312,3 +312,31 @@ def test_nuscenes_map_node_coordinates_must_be_finite_numbers(tmp_path, value):
     p.write_text(json.dumps(d))
     with pytest.raises(InputError, match=r"singapore-test\.json, key 'node\[2\]': node coordinates must be finite numbers"):
         read_vector_map(p, "nuscenes")
+
+
+# --- map render never writes over the map it reads, nor someone's JSON --------------------------
+def test_map_render_never_overwrites_the_map_it_reads_or_a_json_that_is_no_sidecar(tmp_path, capsys):
+    from test_vector import _nuscenes_json
+
+    src = _nuscenes_json(tmp_path)  # singapore-test.json, a nuScenes map expansion
+    kept = src.read_bytes()
+    # before: wrote singapore-test.png and its sidecar singapore-test.json over the map (the sidecar
+    # replaced the whole map expansion file)
+    assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1",
+                 "--out", str(tmp_path / "singapore-test.png")]) == 1
+    err = capsys.readouterr().err
+    assert "writing singapore-test.json would overwrite the map being read; pick another --out name" in err
+    assert src.read_bytes() == kept and not (tmp_path / "singapore-test.png").exists()
+    # before: --out the map itself wrote the PNG over it
+    assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(src)]) == 1
+    assert "--out must name a .png file" in capsys.readouterr().err and src.read_bytes() == kept
+    notes = tmp_path / "notes.json"
+    notes.write_text('{"mine": true}')
+    assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1",
+                 "--out", str(tmp_path / "notes.png")]) == 1
+    assert "notes.json, the sidecar of --out, exists and is not a map sidecar: not overwritten" in capsys.readouterr().err
+    assert notes.read_text() == '{"mine": true}'
+    out = tmp_path / "r.png"
+    for _ in range(2):  # its own sidecar is rewritten on a second render
+        assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(out)]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["resolution_m"] == 1.0

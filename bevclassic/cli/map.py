@@ -39,9 +39,39 @@ def add_arguments(p):
                    help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")
 
 
+def _check_render_outputs(args) -> None:
+    """--out, its sidecar NAME.json and NAME_preview.png must not replace the map being read nor
+    someone's file: ``render maps/town.json --out maps/town.png`` wrote the sidecar over the
+    nuScenes map expansion town.json (630 KB -> 297 bytes)."""
+    import os
+
+    from ..errors import InputError
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise InputError("--out must name a .png file (the base map; its sidecar NAME.json is written beside it)",
+                         file=out)
+    side = out.with_suffix(".json")
+    outputs = [out, side] + ([] if args.no_preview else [out.with_name(out.stem + "_preview.png")])
+    src = Path(args.map)
+    for p in outputs:
+        if p.exists() and src.exists() and os.path.samefile(p, src):
+            raise InputError(f"writing {p.name} would overwrite the map being read; pick another --out name "
+                             f"(e.g. {out.with_name(out.stem + '_raster.png')})", file=out)
+    if side.exists():  # a sidecar of an earlier render is rewritten; any other JSON file is kept
+        try:
+            d = json.loads(side.read_text(encoding="utf-8-sig")) if side.stat().st_size < 2 ** 20 else None
+        except (OSError, ValueError, RecursionError):
+            d = None
+        if not (isinstance(d, dict) and "resolution_m" in d and "bounds" in d):
+            raise InputError(f"{side.name}, the sidecar of --out, exists and is not a map sidecar: not overwritten; "
+                             "pick another --out name", file=side)
+
+
 def run(args) -> int:
     if args.map_command == "render":  # before any work: --out must be a writable file path
         check_out_file(args.out)
+        _check_render_outputs(args)
     from ..raster import set_max_raster_mb, write_bitmask_png
     from ..vector import rasterize, read_vector_map
     from ..vector.rasterize import check_resolution, window_frame
