@@ -340,3 +340,21 @@ def test_map_render_never_overwrites_the_map_it_reads_or_a_json_that_is_no_sidec
     for _ in range(2):  # its own sidecar is rewritten on a second render
         assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(out)]) == 0
     assert json.loads(out.with_suffix(".json").read_text())["resolution_m"] == 1.0
+
+
+# --- eval-compare --out replaces only a table of its own --------------------------------------------
+def test_eval_compare_out_never_overwrites_a_file_it_did_not_write(tmp_path, capsys):
+    ds = _planted(tmp_path, n=2)
+    run = tmp_path / "run"
+    assert main(["eval", str(ds), "--out", str(run), "-q", "--no-plots", *PLANTED_SET]) == 0
+    for victim in (run / "predictions.jsonl", ds / "samples.jsonl"):
+        kept = victim.read_bytes()
+        capsys.readouterr()
+        # before: the table was written over them (a run's predictions, a dataset's samples gone)
+        assert main(["eval-compare", str(run), "--out", str(victim)]) == 1
+        assert "exists and is not a table eval-compare wrote" in capsys.readouterr().err
+        assert victim.read_bytes() == kept
+    table = tmp_path / "t.md"
+    for _ in range(2):  # its own table is rewritten
+        assert main(["eval-compare", str(run), "--out", str(table)]) == 0
+    assert table.read_text().startswith("Split: overall")

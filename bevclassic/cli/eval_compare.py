@@ -5,6 +5,10 @@ import sys
 from pathlib import Path
 
 
+#: how every table file eval-compare writes starts
+_HEAD = b"Split: "
+
+
 def add_arguments(p):
     p.add_argument("runs", nargs="+", help="eval run folders (each with metrics.json and config.json)")
     p.add_argument("--split", default="overall", choices=("overall", "day", "night", "rain"))
@@ -15,6 +19,22 @@ def add_arguments(p):
 def run(args) -> int:
     from ..report import compare_notes, compare_table, load_run
 
+    if args.out:  # before any work; only a table of ours is replaced (it overwrote any file:
+        # a run's predictions.jsonl, a dataset's samples.jsonl)
+        from .._io import check_out_file
+        from ..errors import InputError
+
+        try:
+            out = check_out_file(args.out)
+            if out.is_file() and out.stat().st_size:
+                with open(out, "rb") as f:
+                    head = f.read(len(_HEAD))
+                if head != _HEAD:
+                    raise InputError("exists and is not a table eval-compare wrote (those start with 'Split: '): "
+                                     "not overwritten; pick another --out", file=out)
+        except InputError as e:
+            print(f"bevclassic eval-compare: error: {e}", file=sys.stderr)
+            return 1
     names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
     if len(names) != len(args.runs):
         print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
@@ -28,8 +48,10 @@ def run(args) -> int:
     for text in notes:
         print(f"bevclassic eval-compare: note: {text}", file=sys.stderr)
     if args.out:
+        from .._io import atomic_write_text
+
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(f"Split: {args.split}\n\n" + "".join(f"Note: {t}\n\n" for t in notes) + table,
-                                  encoding="utf-8")
+        atomic_write_text(Path(args.out), f"Split: {args.split}\n\n" + "".join(f"Note: {t}\n\n" for t in notes)
+                          + table)
     print(table, end="")
     return 0
