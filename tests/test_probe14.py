@@ -358,3 +358,14 @@ def test_eval_compare_out_never_overwrites_a_file_it_did_not_write(tmp_path, cap
     for _ in range(2):  # its own table is rewritten
         assert main(["eval-compare", str(run), "--out", str(table)]) == 0
     assert table.read_text().startswith("Split: overall")
+
+
+def test_train_retriever_out_never_overwrites_a_file_that_is_no_model(tmp_path, capsys):
+    pytest.importorskip("torch")
+    ds = _planted(tmp_path, n=2)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    # before: trained, then torch.save replaced notes.txt with the model
+    assert main(["train-retriever", str(ds), "--out", str(notes), "--epochs", "1"]) == 1
+    assert f"{notes}: exists and is not a model file: not overwritten" in capsys.readouterr().err
+    assert notes.read_text() == "mine"

@@ -59,7 +59,13 @@ def _config(args):
 
 
 def run(args) -> int:
-    check_out_file(args.out)  # before training, not after it
+    out = check_out_file(args.out)  # before training, not after it
+    if out.is_file() and out.stat().st_size:
+        with open(out, "rb") as f:  # torch.save writes a zip archive: anything else is someone's file
+            if f.read(4) != b"PK\x03\x04":
+                print(f"bevclassic train-retriever: error: {out}: exists and is not a model file: not "
+                      "overwritten; pick another --out", file=sys.stderr)
+                return 1
     from .._optional import require
     from ..errors import ConfigError
 
