@@ -125,6 +125,9 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     m = as_map(map_raster, resolution=resolution, bounds=bounds, classes=classes)
     if localizer is None:
         localizer = Localizer(resolve(preset, overrides)[1])
+    elif not isinstance(localizer, Localizer):  # a preset name here was "'str' object has no attribute"
+        raise TypeError(f"localizer must be a bc.Localizer, got {type(localizer).__name__} {localizer!r:.60}; "
+                        "a preset by name is preset=...")
     grid = SearchGrid(tuple(float(v) for v in (window if window is not None else m.bounds)), grid_cells)
     if not m.frame.contains(grid.window):
         raise ValueError(f"window {grid.window} is not inside the map bounds {m.bounds}")

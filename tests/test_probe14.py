@@ -369,3 +369,17 @@ def test_train_retriever_out_never_overwrites_a_file_that_is_no_model(tmp_path, 
     assert main(["train-retriever", str(ds), "--out", str(notes), "--epochs", "1"]) == 1
     assert f"{notes}: exists and is not a model file: not overwritten" in capsys.readouterr().err
     assert notes.read_text() == "mine"
+
+
+def test_api_localize_says_what_localizer_must_be(tmp_path):
+    import numpy as np
+
+    import bevclassic as bc
+
+    bits = np.zeros((400, 400), np.uint8)
+    bits[180:220, :] = 1
+    q = np.zeros((200, 200), np.uint8)
+    q[:, 90:110] = 1
+    # before: AttributeError: 'str' object has no attribute 'localize'
+    with pytest.raises(TypeError, match=r"localizer must be a bc\.Localizer, got str 'fast'; a preset by name is preset="):
+        bc.localize(q, bits, resolution=0.5, bounds=(0, 0, 200, 200), localizer="fast")
