@@ -196,6 +196,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
 
     out = Path(out)
     check_own_folder(out, "bundle.json", "localize bundle")
+    earlier = _bundle_files(out)
     out.mkdir(parents=True, exist_ok=True)
     sample = dataset[sample_id]
     result = localizer.localize_sample(dataset, sample, reuse_window=False)
@@ -293,4 +294,18 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
     bundle["files"] = files
     (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n", encoding="utf-8")
+    for name in earlier - set(files.values()):  # an earlier bundle's picture (another sample, aligner)
+        (out / name).unlink(missing_ok=True)
     return bundle
+
+
+def _bundle_files(out: Path) -> set[str]:
+    """The pictures an earlier bundle in ``out`` listed in its bundle.json (plain names only)."""
+    try:
+        files = json.loads((out / "bundle.json").read_text(encoding="utf-8")).get("files")
+    except (OSError, ValueError, AttributeError, RecursionError):
+        return set()
+    if not isinstance(files, dict):
+        return set()
+    return {v for v in files.values() if isinstance(v, str) and v.endswith(".png") and "/" not in v
+            and "\\" not in v and not v.startswith(".")}

@@ -383,3 +383,24 @@ def test_api_localize_says_what_localizer_must_be(tmp_path):
     # before: AttributeError: 'str' object has no attribute 'localize'
     with pytest.raises(TypeError, match=r"localizer must be a bc\.Localizer, got str 'fast'; a preset by name is preset="):
         bc.localize(q, bits, resolution=0.5, bounds=(0, 0, 200, 200), localizer="fast")
+
+
+# --- a localize bundle holds this sample's pictures only ----------------------------------------
+def test_a_localize_bundle_rewritten_drops_the_earlier_bundles_pictures(tmp_path):
+    from test_dataset import _hand_made
+
+    root = _hand_made(tmp_path / "ds")
+    out = tmp_path / "why"
+    assert main(["localize", str(root), "--id", "s0", "--out", str(out)]) == 0
+    # an earlier bundle (of another sample, or another aligner: ORB's debug_align1_matches.png) listed a
+    # picture this one does not draw; before, it stayed beside the new bundle, passing for this sample's
+    b = json.loads((out / "bundle.json").read_text())
+    b["files"]["align1.matches"] = "debug_align1_matches.png"
+    (out / "bundle.json").write_text(json.dumps(b))
+    (out / "debug_align1_matches.png").write_bytes(b"old picture")
+    (out / "my_notes.txt").write_text("mine")  # not a bundle's file: kept
+    assert main(["localize", str(root), "--id", "s1", "--out", str(out)]) == 0
+    assert not (out / "debug_align1_matches.png").exists()
+    assert (out / "my_notes.txt").read_text() == "mine"
+    now = json.loads((out / "bundle.json").read_text())
+    assert now["sample"] == "s1" and all((out / name).is_file() for name in now["files"].values())
