@@ -124,6 +124,28 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
                          "use a new or empty folder", file=path)
 
 
+def listed_files(folder: str | Path, marker: str) -> set[str]:
+    """The file names that ``folder/marker`` (the JSON record a command wrote there last) lists
+    under ``"files"`` (a list or the values of a mapping): the files its earlier run wrote. Plain
+    names only; nothing when the record is missing or unreadable."""
+    import json
+
+    try:
+        files = json.loads((Path(folder) / marker).read_text(encoding="utf-8")).get("files")
+    except (OSError, ValueError, AttributeError, RecursionError):
+        return set()
+    names = files.values() if isinstance(files, dict) else files if isinstance(files, list) else ()
+    return {v for v in names if isinstance(v, str) and v and v != marker and "/" not in v and "\\" not in v
+            and not v.startswith(".")}
+
+
+def remove_stale(folder: str | Path, earlier: set[str], now) -> None:
+    """Remove the files an earlier run of a command listed (:func:`listed_files`) that this run did
+    not write: a picture of another sample must not pass for this one's."""
+    for name in set(earlier) - set(now):
+        (Path(folder) / name).unlink(missing_ok=True)
+
+
 def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be written as a file: not a folder, and its
     folder (or the nearest existing parent of it) writable. Raises :class:`InputError`."""

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import check_own_folder
+from ._io import check_own_folder, listed_files, remove_stale
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, heat,
@@ -196,7 +196,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
 
     out = Path(out)
     check_own_folder(out, "bundle.json", "localize bundle")
-    earlier = _bundle_files(out)
+    earlier = listed_files(out, "bundle.json")
     out.mkdir(parents=True, exist_ok=True)
     sample = dataset[sample_id]
     result = localizer.localize_sample(dataset, sample, reuse_window=False)
@@ -294,18 +294,6 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
     bundle["files"] = files
     (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n", encoding="utf-8")
-    for name in earlier - set(files.values()):  # an earlier bundle's picture (another sample, aligner)
-        (out / name).unlink(missing_ok=True)
+    remove_stale(out, earlier, files.values())  # an earlier bundle's pictures (another sample, aligner)
     return bundle
 
-
-def _bundle_files(out: Path) -> set[str]:
-    """The pictures an earlier bundle in ``out`` listed in its bundle.json (plain names only)."""
-    try:
-        files = json.loads((out / "bundle.json").read_text(encoding="utf-8")).get("files")
-    except (OSError, ValueError, AttributeError, RecursionError):
-        return set()
-    if not isinstance(files, dict):
-        return set()
-    return {v for v in files.values() if isinstance(v, str) and v.endswith(".png") and "/" not in v
-            and "\\" not in v and not v.startswith(".")}

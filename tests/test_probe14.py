@@ -404,3 +404,22 @@ def test_a_localize_bundle_rewritten_drops_the_earlier_bundles_pictures(tmp_path
     assert (out / "my_notes.txt").read_text() == "mine"
     now = json.loads((out / "bundle.json").read_text())
     assert now["sample"] == "s1" and all((out / name).is_file() for name in now["files"].values())
+
+
+def test_a_bev_folder_rewritten_drops_the_earlier_runs_camera_pictures(tmp_path):
+    import numpy as np
+
+    pts = np.random.default_rng(0).uniform(-20, 20, (500, 4)).astype(np.float32)
+    pts[:, 2] = 0.0
+    pts[:, 3] = 0.5
+    pts.tofile(tmp_path / "a.bin")
+    out = tmp_path / "b"
+    argv = ["bev", str(tmp_path / "a.bin"), "--format", "kitti_bin", "-q", "--out", str(out)]
+    assert main(argv) == 0
+    rec = json.loads((out / "bev.json").read_text())
+    rec["files"].append("camera_side_by_side.png")  # an earlier run on a sample with cameras drew it
+    (out / "bev.json").write_text(json.dumps(rec))
+    (out / "camera_side_by_side.png").write_bytes(b"another sample's cameras")
+    assert main(argv) == 0  # before: that picture stayed beside this lidar-only BEV
+    assert not (out / "camera_side_by_side.png").exists()
+    assert all((out / n).is_file() for n in json.loads((out / "bev.json").read_text())["files"])

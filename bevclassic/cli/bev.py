@@ -122,7 +122,7 @@ def _load_input(args):
 
 
 def run(args) -> int:
-    from .._io import check_out_dir, check_own_folder
+    from .._io import check_out_dir, check_own_folder, listed_files, remove_stale
     from ..config import parse_overrides, to_mapping
     from ..raster import write_bitmask_png
     from ..registry import create
@@ -130,6 +130,7 @@ def run(args) -> int:
 
     out = check_out_dir(args.out)
     check_own_folder(out, "bev.json", "bev output folder")
+    earlier = listed_files(out, "bev.json")
     inputs, name = _load_input(args)
     options = parse_overrides(args.set)
     if args.history is not None:
@@ -171,6 +172,7 @@ def run(args) -> int:
 
     summary["files"] = files
     (out / "bev.json").write_text(json.dumps(summary, indent=2))
+    remove_stale(out, earlier, files)  # e.g. an earlier sample's camera pictures beside a lidar-only BEV
     if not args.quiet:
         print(f"bev       {name}: {result.n_points} points, {cpu_s * 1000:.0f} ms CPU")
         print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
