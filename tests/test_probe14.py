@@ -423,3 +423,12 @@ def test_a_bev_folder_rewritten_drops_the_earlier_runs_camera_pictures(tmp_path)
     assert main(argv) == 0  # before: that picture stayed beside this lidar-only BEV
     assert not (out / "camera_side_by_side.png").exists()
     assert all((out / n).is_file() for n in json.loads((out / "bev.json").read_text())["files"])
+
+
+def test_class_weights_that_weigh_every_class_zero_are_refused(tmp_path, capsys):
+    ds = _planted(tmp_path, n=1)
+    zero = json.dumps({c: 0 for c in ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area",
+                                      "divider")})
+    # before: every sample declined, "best correlation 0.000 <= 0: the query does not match the block"
+    assert main(["eval", str(ds), "--out", str(tmp_path / "run"), "--set", f"aligner.options.class_weights={zero}"]) == 2
+    assert "class_weights: at least one class needs a positive weight" in capsys.readouterr().err

@@ -589,6 +589,10 @@ class CorrelationAligner:
                     raise ValueError(f"class_weights: unknown class {k!r}{hint} (classes: {', '.join(CLASSES)})")
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
                     raise ValueError(f"class_weights[{k!r}] must be a number >= 0, got {v!r}")
+            if not any(self.class_weights.get(c, 1.0) > 0 for c in CLASSES):
+                # every sample would decline with "best correlation 0.000 <= 0: the query does not match"
+                raise ValueError("class_weights: at least one class needs a positive weight (classes not named "
+                                 "weigh 1)")
 
     def __init__(self, config: "CorrelationAligner.Config"):
         self.config = config
