@@ -162,10 +162,17 @@ def projection_for(lat, lon, *, kind: str = "auto") -> Projection:
         raise ValueError(f"kind must be 'auto', 'utm' or 'tmerc', got {kind!r}")
     lat_c = float((lat.min() + lat.max()) / 2)
     lon_c = float((lon.min() + lon.max()) / 2)
+    if lon.max() - lon.min() > 180.0:
+        # across the antimeridian (Fiji, Chukotka): the centre of the short arc. The plain mean lies on
+        # the far side of the globe, where the projection turned the map by 180 degrees (north down)
+        east = np.where(lon < 0.0, lon + 360.0, lon)
+        lon_c = float((east.min() + east.max()) / 2)
+        lon_c = lon_c - 360.0 if lon_c > 180.0 else lon_c
     zone, hemi = utm_zone(lat_c, lon_c)
     if kind == "auto":
         cm = -183.0 + 6.0 * zone
-        reach = max(abs(lon.min() - cm), abs(lon.max() - cm))
+        off = (lon - cm + 180.0) % 360.0 - 180.0  # degrees east of the zone's meridian, the short way
+        reach = float(np.abs(off).max())
         polar = lat.max() > 84.0 or lat.min() < -80.0
         kind = "tmerc" if polar or reach > 3.0 + _ZONE_SLACK_DEG else "utm"
     if kind == "tmerc":

@@ -432,3 +432,20 @@ def test_class_weights_that_weigh_every_class_zero_are_refused(tmp_path, capsys)
     # before: every sample declined, "best correlation 0.000 <= 0: the query does not match the block"
     assert main(["eval", str(ds), "--out", str(tmp_path / "run"), "--set", f"aligner.options.class_weights={zero}"]) == 2
     assert "class_weights: at least one class needs a positive weight" in capsys.readouterr().err
+
+
+# --- a map across the antimeridian keeps north up -------------------------------------------------
+def test_a_lonlat_map_across_the_antimeridian_is_projected_north_up_and_to_scale():
+    import math
+
+    from bevclassic.geodesy import projection_for
+
+    lats, lons = [10.0, 10.0], [179.998, -179.9989]  # 0.0031 degrees apart across 180
+    p = projection_for(lats, lons)
+    (x0, y0), (x1, y1), (xn, yn) = p.forward([10.0, 10.0, 10.001], [179.998, -179.9989, 179.998])
+    # before: centred on longitude 0, the far side of the globe: north pointed down (yn < y0), east
+    # pointed west, at y = 17.8e6 m: the rendered map was turned by 180 degrees, silently
+    assert yn - y0 == pytest.approx(110.6, abs=1.0)  # 0.001 deg of latitude, north up
+    east = 0.0031 * 111320 * math.cos(math.radians(10))
+    assert x1 - x0 == pytest.approx(east, rel=0.01) and abs(y1 - y0) < 5.0
+    assert projection_for([49.0, 49.01], [8.4, 8.41]).zone == 32  # an ordinary map is unchanged
