@@ -449,3 +449,31 @@ def test_a_lonlat_map_across_the_antimeridian_is_projected_north_up_and_to_scale
     east = 0.0031 * 111320 * math.cos(math.radians(10))
     assert x1 - x0 == pytest.approx(east, rel=0.01) and abs(y1 - y0) < 5.0
     assert projection_for([49.0, 49.01], [8.4, 8.41]).zone == 32  # an ordinary map is unchanged
+
+
+# --- the lidar front end's grids are checked against the raster limit ------------------------------
+@pytest.mark.parametrize("setting, fragment", [
+    # before: numpy "Unable to allocate 11.9 GiB" / "6.10 GiB" / "168. GiB" / "22.4 GiB" tracebacks in `bev`
+    # (per-sample error rows in eval); an allocation that fits was made (range_step_m=1e-4: a 3.4 GB peak)
+    ("bev.march.n_azimuth=10000000", "key 'segmenter.options.bev.march': lidar polar march of 10000000 azimuths"),
+    ("bev.march.range_step_m=0.0001", "lidar polar march of 1024 azimuths x 800000 range bins"),
+    ("bev.ground.cell_m=0.001", "key 'segmenter.options.bev.ground': lidar ground surface of 150 m at 0.001 m cells"),
+    ("bev.ground.plane_iterations=1000000000", "ground-plane RANSAC of 1000000000 iterations"),
+])
+def test_lidar_grid_options_beyond_the_raster_limit_are_one_line_before_any_work(tmp_path, capsys, setting, fragment):
+    import numpy as np
+
+    pts = np.random.default_rng(0).uniform(-20, 20, (500, 4)).astype(np.float32)
+    pts[:, 2] = 0.0
+    pts.tofile(tmp_path / "a.bin")
+    out = tmp_path / "b"
+    assert main(["bev", str(tmp_path / "a.bin"), "--format", "kitti_bin", "-q", "--out", str(out),
+                 "--set", setting]) == 1
+    err = capsys.readouterr().err
+    assert fragment in err and "above the" in err and "raster limit" in err and "Traceback" not in err
+    assert not out.exists()
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    for name in ("lidar", "fusion"):  # the presets' own grids pass
+        Localizer(resolve(name)[1])

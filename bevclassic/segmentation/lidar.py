@@ -10,6 +10,8 @@ BEV is built (the paper's multi-frame input). The front end is
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -102,6 +104,19 @@ class LidarSegmenter:
         # per-cell statistics, masks and the float layers of the BEV at once
         check_raster_size(self.frame.shape, 16, 4.0, what=f"lidar BEV of {config.size_m:g} m at "
                           f"{config.resolution:g} m/px", key="segmenter.options.size_m")
+        # the front end's own grids, allocated per sweep (n_azimuth=1e7, range_step_m=1e-4, ground
+        # cell_m=0.001 and plane_iterations=1e9 asked numpy for 6-168 GiB: a MemoryError traceback in
+        # `bev`, and whatever fits allocated)
+        march, ground = config.bev.march, config.bev.ground
+        n_range = int(math.ceil(march.max_range_m / march.range_step_m)) if march.range_step_m > 0 else 0
+        check_raster_size((march.n_azimuth, n_range), 8, 8.0, key="segmenter.options.bev.march",
+                          what=f"lidar polar march of {march.n_azimuth} azimuths x {n_range} range bins "
+                               f"(max_range_m / range_step_m)")
+        n_cells = int(math.ceil(2 * ground.extent_m / ground.cell_m)) if ground.cell_m > 0 else 0
+        check_raster_size((n_cells, n_cells), 8, 8.0, key="segmenter.options.bev.ground",
+                          what=f"lidar ground surface of {2 * ground.extent_m:g} m at {ground.cell_m:g} m cells")
+        check_raster_size((ground.plane_iterations, 3), 4, 8.0, key="segmenter.options.bev.ground.plane_iterations",
+                          what=f"ground-plane RANSAC of {ground.plane_iterations} iterations")
 
     def read(self, inputs: SensorInput) -> PointCloud:
         """The sample's sweep, with up to ``max_history`` earlier ones accumulated into its ego frame."""
