@@ -477,3 +477,17 @@ def test_lidar_grid_options_beyond_the_raster_limit_are_one_line_before_any_work
 
     for name in ("lidar", "fusion"):  # the presets' own grids pass
         Localizer(resolve(name)[1])
+
+
+def test_a_memory_error_in_any_command_is_one_line(monkeypatch, capsys):
+    import bevclassic.cli.presets as P
+
+    def boom(args):
+        raise MemoryError("Unable to allocate 11.9 GiB for an array with shape (1600000000,) and data type int64")
+    monkeypatch.setattr(P, "run", boom)
+    # before: the MemoryError traceback (e.g. `bev cloud --set bev.march.n_azimuth=...` on a cloud of 10^8 points)
+    assert main(["presets"]) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == ("bevclassic presets: error: out of memory (Unable to allocate 11.9 GiB for an array with "
+                           "shape (1600000000,) and data type int64); a smaller input or option is needed (finished "
+                           "files are kept)")

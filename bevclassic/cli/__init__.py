@@ -120,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         where = f": {e.filename}" if e.filename else ""
         print(f"bevclassic {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 1
+    except MemoryError as e:  # numpy's "Unable to allocate 11.9 GiB ...": one line, not a traceback
+        print(f"bevclassic {args.command}: error: out of memory ({e or 'MemoryError'}); a smaller input or "
+              f"option is needed (finished files are kept)", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"bevclassic {args.command}: interrupted", file=sys.stderr)
         return 130
