@@ -491,3 +491,17 @@ def test_a_memory_error_in_any_command_is_one_line(monkeypatch, capsys):
     assert err.strip() == ("bevclassic presets: error: out of memory (Unable to allocate 11.9 GiB for an array with "
                            "shape (1600000000,) and data type int64); a smaller input or option is needed (finished "
                            "files are kept)")
+
+
+def test_camera_ipm_options_that_would_not_fit_or_end_are_refused_when_built():
+    from bevclassic.errors import ConfigError, InputError
+    from bevclassic.registry import create
+
+    # before: per sample "MemoryError: Unable to allocate 37.3 GiB ... (200000, 200000) bool"
+    with pytest.raises(InputError, match=r"camera IPM canvas at 0\.0005 m/px \(resolution / ipm\.fine_factor\) would be "
+                                         r"200000 x 200000 px"):
+        create("segmenter", "camera", {"ipm": {"fine_factor": 1000}})
+    # before: 3.5e7 Python steps along each camera ray, past a minute per sample
+    with pytest.raises((ConfigError, ValueError), match=r"max_range_m / shadow_step_m = 35000000 steps"):
+        create("segmenter", "camera", {"ipm": {"shadow_step_m": 1e-6}})
+    create("segmenter", "camera", {})

@@ -80,6 +80,15 @@ class IPMConfig:
     def __post_init__(self):
         if self.max_range_m <= 0 or self.fine_factor < 1 or self.shadow_step_m <= 0:
             raise ValueError("max_range_m and shadow_step_m must be positive and fine_factor >= 1")
+        # the shadow cast steps along every ray max_range_m / shadow_step_m times, in Python
+        # (1e-6: 3.5e7 steps per camera, past a minute per sample)
+        if self.max_range_m / self.shadow_step_m > MAX_SHADOW_STEPS:
+            raise ValueError(f"max_range_m / shadow_step_m = {self.max_range_m / self.shadow_step_m:.0f} steps along "
+                             f"each camera ray, more than {MAX_SHADOW_STEPS}; use a longer shadow_step_m")
+
+
+#: most steps of the shadow cast along a camera ray (35 m in 1 cm steps)
+MAX_SHADOW_STEPS = 3500
 
 
 @dataclass(frozen=True, eq=False)

@@ -61,6 +61,11 @@ class CameraSegmenter:
 
         check_raster_size(self.frame.shape, 16, 4.0, what=f"camera BEV of {config.size_m:g} m at "
                           f"{config.resolution:g} m/px", key="segmenter.options.size_m")
+        # the IPM mosaic is sampled fine_factor x finer (1000: a 37 GiB mask asked per sample)
+        f = config.ipm.fine_factor
+        check_raster_size((self.frame.shape[0] * f, self.frame.shape[1] * f), 8, 4.0,
+                          what=f"camera IPM canvas at {config.resolution / f:g} m/px (resolution / ipm.fine_factor)",
+                          key="segmenter.options.ipm.fine_factor")
 
     def segment(self, inputs: SensorInput) -> BEVRaster:
         return self.run(inputs).bev
