@@ -648,8 +648,10 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
     o = metrics["splits"]["overall"]
     from .report import pct
 
-    rows = [("samples", str(o["n"])), ("localized (ok)", f"{o['n_ok']}"),
-            ("top-1x1", pct(o["top1x1"])), ("top-3x3", pct(o["top3x3"]))]
+    rows = [("samples", str(o["n"])), ("localized (ok)", f"{o['n_ok']}")]
+    if metrics.get("n_unscored"):  # "samples 0" alone read as nothing localized on a dataset without truth
+        rows.append(("no true pose", f"{metrics['n_unscored']} (localized, not scored: predictions.jsonl)"))
+    rows += [("top-1x1", pct(o["top1x1"])), ("top-3x3", pct(o["top3x3"]))]
     rows += [(f"Recall@{k} m", pct(v)) for k, v in o["recall_m"].items()]
     rows += [(f"heading@{k} deg", pct(v)) for k, v in o["heading_recall_deg"].items()]
     med = o["median_error_m"]

@@ -40,7 +40,9 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
     lines = [f"# Evaluation: preset `{label}`", "",
              f"- dataset: `{dataset}`",
              f"- samples scored: {metrics['n_samples']} (predicted {metrics['n_predicted']}, "
-             f"localized ok {o['n_ok']})",
+             f"localized ok {o['n_ok']})"
+             + (f"; {metrics['n_unscored']} more without a ground-truth pose: localized (predictions.jsonl), "
+                "not scored" if metrics.get("n_unscored") else ""),
              f"- stages: segmenter `{config['segmenter']['name']}`, retriever `{config['retriever']['name']}`, "
              f"aligner `{config['aligner']['name']}`; frames {config['frames']}{_frames_used(metrics, config)}, "
              f"top_k {config['top_k']}",

@@ -505,3 +505,17 @@ def test_camera_ipm_options_that_would_not_fit_or_end_are_refused_when_built():
     with pytest.raises((ConfigError, ValueError), match=r"max_range_m / shadow_step_m = 35000000 steps"):
         create("segmenter", "camera", {"ipm": {"shadow_step_m": 1e-6}})
     create("segmenter", "camera", {})
+
+
+def test_a_dataset_without_true_poses_says_its_samples_were_localized_not_scored(tmp_path, capsys):
+    ds = _planted(tmp_path, n=3)
+    lines = [json.loads(t) for t in (ds / "samples.jsonl").read_text().splitlines()]
+    for d in lines:
+        d.pop("pose")  # a field recording: nothing to score against
+    (ds / "samples.jsonl").write_text("".join(json.dumps(d) + "\n" for d in lines))
+    out = tmp_path / "run"
+    assert main(["eval", str(ds), "--out", str(out), "--no-plots", *PLANTED_SET]) == 0
+    printed = capsys.readouterr().out
+    # before: only "samples 0" and "localized (ok) 0" after "3 localized now"
+    assert "no true pose    3 (localized, not scored: predictions.jsonl)" in printed
+    assert "3 more without a ground-truth pose: localized (predictions.jsonl), not scored" in (out / "report.md").read_text()
