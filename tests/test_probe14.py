@@ -519,3 +519,15 @@ def test_a_dataset_without_true_poses_says_its_samples_were_localized_not_scored
     # before: only "samples 0" and "localized (ok) 0" after "3 localized now"
     assert "no true pose    3 (localized, not scored: predictions.jsonl)" in printed
     assert "3 more without a ground-truth pose: localized (predictions.jsonl), not scored" in (out / "report.md").read_text()
+
+
+def test_dataset_res_that_cuts_no_whole_query_is_a_usage_line_before_the_map_is_read(tmp_path, capsys):
+    from test_vector import _nuscenes_json
+
+    src = _nuscenes_json(tmp_path)
+    out = tmp_path / "ds"
+    # before: the map was read, then a ValueError traceback "query extent 100.0 m is not a whole number of 0.3 m pixels"
+    assert main(["dataset", "from-map", str(src), "--format", "nuscenes", "--samples", "1", "--out", str(out),
+                 "--res", "0.3"]) == 2
+    assert ("--res 0.3: the 100 m BEV query is not a whole number of 0.3 m pixels" in capsys.readouterr().err
+            and not out.exists())

@@ -66,6 +66,14 @@ def run(args) -> int:
 
     set_max_raster_mb(args.max_raster_mb)
     check_resolution(args.res)
+    from ..geometry import EgoFrame
+
+    try:  # every builder writes 100 m queries: before reading the map, not a traceback after it
+        EgoFrame.square(100.0, args.res)
+    except ValueError:
+        print(f"bevclassic dataset {args.dataset_command}: error: --res {args.res:g}: the 100 m BEV query is not a "
+              f"whole number of {args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", file=sys.stderr)
+        return 2
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
         if args.dataset_command == "nuscenes":
