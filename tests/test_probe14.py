@@ -336,6 +336,12 @@ def test_map_render_never_overwrites_the_map_it_reads_or_a_json_that_is_no_sidec
                  "--out", str(tmp_path / "notes.png")]) == 1
     assert "notes.json, the sidecar of --out, exists and is not a map sidecar: not overwritten" in capsys.readouterr().err
     assert notes.read_text() == '{"mine": true}'
+    photo = tmp_path / "photo.png"
+    photo.write_bytes(b"\x89PNG my picture")
+    # before: overwritten with the raster (and photo_preview.png written beside it)
+    assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(photo)]) == 1
+    assert "exists and is not a base map (no sidecar photo.json beside it): not overwritten" in capsys.readouterr().err
+    assert photo.read_bytes() == b"\x89PNG my picture"
     out = tmp_path / "r.png"
     for _ in range(2):  # its own sidecar is rewritten on a second render
         assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(out)]) == 0

@@ -66,6 +66,9 @@ def _check_render_outputs(args) -> None:
         if not (isinstance(d, dict) and "resolution_m" in d and "bounds" in d):
             raise InputError(f"{side.name}, the sidecar of --out, exists and is not a map sidecar: not overwritten; "
                              "pick another --out name", file=side)
+    elif out.exists():  # a base map has its sidecar: a PNG without one is someone's picture
+        raise InputError(f"exists and is not a base map (no sidecar {side.name} beside it): not overwritten; "
+                         "pick another --out name", file=out)
 
 
 def run(args) -> int:
