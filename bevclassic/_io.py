@@ -56,6 +56,14 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        # mkstemp makes the file private (0600): metrics.json, config.json and a rewritten
+        # predictions.jsonl of a shared run folder were unreadable by the team. The replaced
+        # file's own mode, else 0644 (as the map index cache; reading the umask would change it)
+        try:
+            mode = path.stat().st_mode & 0o777
+        except OSError:
+            mode = 0o644
+        os.chmod(tmp, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -537,3 +537,23 @@ def test_dataset_res_that_cuts_no_whole_query_is_a_usage_line_before_the_map_is_
                  "--res", "0.3"]) == 2
     assert ("--res 0.3: the 100 m BEV query is not a whole number of 0.3 m pixels" in capsys.readouterr().err
             and not out.exists())
+
+
+# --- files rewritten atomically are as readable as the others ----------------------------------------
+def test_atomically_written_run_files_are_not_private(tmp_path):
+    import os
+    import stat
+
+    from bevclassic._io import atomic_write_text
+
+    ds = _planted(tmp_path, n=2)
+    out = tmp_path / "run"
+    assert main(["eval", str(ds), "--out", str(out), "-q", "--no-plots", *PLANTED_SET]) == 0
+    # before: config.json and metrics.json were 0600 (mkstemp's), the other files 0644
+    for name in ("config.json", "metrics.json", "predictions.jsonl"):
+        assert stat.S_IMODE(os.stat(out / name).st_mode) & 0o044 == 0o044, name
+    f = tmp_path / "x.txt"
+    f.write_text("a")
+    os.chmod(f, 0o640)
+    atomic_write_text(f, "b")  # a replaced file keeps its own mode
+    assert stat.S_IMODE(os.stat(f).st_mode) == 0o640 and f.read_text() == "b"
