@@ -1055,14 +1055,24 @@ class PredictionWriter:
     def write(self, pred: Prediction) -> None:
         if pred.id in self.digests:
             pred = replace(pred, extra={**pred.extra, DIGEST_KEY: self.digests[pred.id]})
-        self._f.write(json.dumps(pred.to_dict(), separators=(",", ":")) + "\n")
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        try:
+            self._f.write(json.dumps(pred.to_dict(), separators=(",", ":")) + "\n")
+            self._f.flush()
+            os.fsync(self._f.fileno())
+        except OSError as e:
+            raise self._named(e) from None
         self.done[pred.id] = pred
+
+    def _named(self, e: OSError) -> OSError:
+        """``e`` naming this file (a full disk said only "No space left on device")."""
+        return OSError(e.errno, f"{e.strerror or e} (the finished lines are kept; a re-run resumes)", str(self.path))
 
     def close(self) -> None:
         if not self._f.closed:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as e:  # the rest of a line that did not fit: repaired as a torn tail on resume
+                raise self._named(e) from None
 
     def __enter__(self):
         return self

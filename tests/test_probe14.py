@@ -557,3 +557,27 @@ def test_atomically_written_run_files_are_not_private(tmp_path):
     os.chmod(f, 0o640)
     atomic_write_text(f, "b")  # a replaced file keeps its own mode
     assert stat.S_IMODE(os.stat(f).st_mode) == 0o640 and f.read_text() == "b"
+
+
+def test_a_full_disk_while_writing_predictions_names_the_file(tmp_path):
+    import errno
+
+    from bevclassic.dataset import Prediction, PredictionWriter
+
+    w = PredictionWriter(tmp_path / "predictions.jsonl")
+
+    class Full:
+        closed = False
+
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self):
+            self.closed = True
+    real, w._f = w._f, Full()
+    real.close()
+    # before: "bevclassic eval: error: No space left on device" (the OSError named no file)
+    with pytest.raises(OSError, match=r"No space left on device \(the finished lines are kept; a re-run resumes\)") as e:
+        w.write(Prediction("s0", None, None, ok=False))
+    assert e.value.filename == str(tmp_path / "predictions.jsonl") and e.value.errno == errno.ENOSPC
+    w.close()
