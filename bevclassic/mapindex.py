@@ -180,7 +180,7 @@ class MapIndexStore:
     """The map-level index of the most recent map (one at a time: memory stays at one map).
 
     ``get(dataset, map_rel, retriever)`` loads it from the cache folder, or builds it and
-    saves it there (unless the map serves one sample only: built in memory, never read again).
+    saves it there (unless the dataset has a map per sample: built in memory, never read again).
     A cached file that is stale or corrupt is rebuilt and replaced.
     ``last`` records what happened on the most recent call: ``"memory"``, ``"loaded"``,
     ``"built"`` (saved) or ``"built-unsaved"``; ``build_s`` the seconds spent.
@@ -221,10 +221,11 @@ class MapIndexStore:
                 self.last = "loaded"
             except InputError:
                 index = None  # stale or corrupt: rebuilt and replaced below
-        if index is None and self._uses(dataset, map_rel) <= 1:
-            # a map of one sample (a 500 m crop per sample, the nuScenes builder's default) is indexed
-            # once and its file would be read by no one: saved, the cache grew by one index per sample
-            # (17 MB per 500 m crop: ~100 GB for nuScenes val's 6,019 samples), the disk without bound
+        if index is None and self._uses(dataset, map_rel) <= 1 and len(self._counts[1]) > 1:
+            # a crop per sample (the nuScenes builder's default): each map is indexed once and its file
+            # would be read by no one: saved, the cache grew by one index per sample (17 MB per 500 m
+            # crop: ~100 GB for nuScenes val's 6,019 samples), the disk without bound. A dataset of one
+            # map keeps its file, also for one sample (a city map's index takes minutes to build)
             index = build_index(retriever, dataset.load_map(map_rel, sample=sample))
             self.last = "built-unsaved"
         if index is None:

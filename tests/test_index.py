@@ -87,8 +87,7 @@ def _dataset(tmp_path, town):
         rel = w.add_map("town", town)
         pose = Pose2D(203.0, 196.0, 0.7)
         qrel, _ = w.write_query("q0", render_query(town, pose, EgoFrame((200, 200), 0.5)))
-        for sid in ("q0", "q1"):  # two samples on the map: a map of one sample is indexed in memory only
-            w.add_sample(Sample(id=sid, map=rel, window=(100.0, 80.0, 300.0, 320.0), pose=pose, query=qrel))
+        w.add_sample(Sample(id="q0", map=rel, window=(100.0, 80.0, 300.0, 320.0), pose=pose, query=qrel))
     return Dataset(tmp_path / "ds")
 
 

@@ -277,6 +277,10 @@ def test_a_map_of_one_sample_is_indexed_in_memory_not_saved_to_the_cache(tmp_pat
     assert cached == ["town"]
     preds = {json.loads(t)["id"]: json.loads(t) for t in (tmp_path / "run" / "predictions.jsonl").read_text().splitlines()}
     assert set(preds) == {"s0", "s1", "s2"} and not any(p.get("reason", "").startswith("error") for p in preds.values())
+    # a dataset of one map keeps its index file also for one sample (a city map's takes minutes to build)
+    one = _hand_made(tmp_path / "one", sample_lines=[lines[1] | {"map": "maps/town.png"}])
+    E.evaluate(one, tmp_path / "run1", plots=False)
+    assert len(list((one / ".cache" / "index").glob("town-*.npz"))) == 1
 
 
 # --- Argoverse 2 map points: numbers only ---------------------------------------------------------
