@@ -385,7 +385,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         label = label or default_label
     label = label or "custom"
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
-    Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
+    from .mapindex import supports_map_index
+
+    # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
+    map_indexed = supports_map_index(Localizer(cfg).retriever)
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
         raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -404,6 +407,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     def tell(text: str) -> None:
         notes.append(text)
         note(text)
+
+    unusable = _unusable_index_cache(ds) if map_indexed else ""
+    if unusable:  # the index is then built in memory by each process, on every run: said, not silent
+        tell(unusable)
 
     with FolderLock(out) as lock:
         if lock.took_over_text:
@@ -490,6 +497,26 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
              f"localized with fewer (at most {max(fewer)}): their history is shorter")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
                    segmenters=segmenters, notes=tuple(notes))
+
+
+def _unusable_index_cache(ds: Dataset) -> str:
+    """Why the map index cache folder cannot be written ("" when it can): BEVCLASSIC_INDEX_CACHE
+    naming a file, a read-only dataset folder."""
+    from ._io import _nearest_existing
+    from .mapindex import cache_dir
+
+    folder = cache_dir(ds.root)
+    base = _nearest_existing(folder)
+    if folder.exists() and not folder.is_dir():
+        why = "it is a file"
+    elif not base.is_dir():
+        why = f"{base} is a file"
+    elif not os.access(base, os.W_OK | os.X_OK):
+        why = f"{base} is not writable"
+    else:
+        return ""
+    return (f"the map index cache {folder} cannot be written ({why}): each process builds the map index in memory, "
+            f"on every run (set BEVCLASSIC_INDEX_CACHE to a writable folder)")
 
 
 def available_cpus() -> int:

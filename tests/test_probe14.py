@@ -585,3 +585,16 @@ def test_a_full_disk_while_writing_predictions_names_the_file(tmp_path):
         w.write(Prediction("s0", None, None, ok=False))
     assert e.value.filename == str(tmp_path / "predictions.jsonl") and e.value.errno == errno.ENOSPC
     w.close()
+
+
+def test_an_index_cache_that_cannot_be_written_is_said_not_silent(tmp_path, monkeypatch, capsys):
+    from test_dataset import _hand_made
+
+    root = _hand_made(tmp_path / "ds")
+    afile = tmp_path / "cache.txt"
+    afile.write_text("")
+    monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(afile))  # a typo: a file, not a folder
+    # before: every run built the index in memory again (minutes on a city map), no word
+    assert main(["eval", str(root), "--out", str(tmp_path / "run"), "-q", "--no-plots"]) == 0
+    assert (f"the map index cache {afile} cannot be written (it is a file): each process builds the map index in "
+            "memory, on every run") in capsys.readouterr().err
