@@ -56,6 +56,14 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        # mkstemp makes the file private (0600): metrics.json, config.json and a rewritten
+        # predictions.jsonl of a shared run folder were unreadable by the team. The replaced
+        # file's own mode, else 0644 (as the map index cache; reading the umask would change it)
+        try:
+            mode = path.stat().st_mode & 0o777
+        except OSError:
+            mode = 0o644
+        os.chmod(tmp, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -122,6 +130,28 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
     if entries:
         raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {listing(entries)}); "
                          "use a new or empty folder", file=path)
+
+
+def listed_files(folder: str | Path, marker: str) -> set[str]:
+    """The file names that ``folder/marker`` (the JSON record a command wrote there last) lists
+    under ``"files"`` (a list or the values of a mapping): the files its earlier run wrote. Plain
+    names only; nothing when the record is missing or unreadable."""
+    import json
+
+    try:
+        files = json.loads((Path(folder) / marker).read_text(encoding="utf-8")).get("files")
+    except (OSError, ValueError, AttributeError, RecursionError):
+        return set()
+    names = files.values() if isinstance(files, dict) else files if isinstance(files, list) else ()
+    return {v for v in names if isinstance(v, str) and v and v != marker and "/" not in v and "\\" not in v
+            and not v.startswith(".")}
+
+
+def remove_stale(folder: str | Path, earlier: set[str], now) -> None:
+    """Remove the files an earlier run of a command listed (:func:`listed_files`) that this run did
+    not write: a picture of another sample must not pass for this one's."""
+    for name in set(earlier) - set(now):
+        (Path(folder) / name).unlink(missing_ok=True)
 
 
 def check_out_file(path: str | Path, *, option: str = "--out") -> Path:

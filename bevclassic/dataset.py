@@ -366,6 +366,9 @@ class Dataset:
         self.samples: list[Sample] = []
         seen: dict[str, int] = {}
         path = self.root / "samples.jsonl"
+        if not path.exists() and (self.root / PARTIAL_SAMPLES).exists():
+            raise DatasetError(f"file not found; {PARTIAL_SAMPLES} is there: the command that wrote this dataset "
+                               "did not finish (interrupted?); run it again (with --overwrite)", file=path)
         for line, obj in read_jsonl(path):
             s = Sample.from_dict(obj, file=path, line=line)
             if s.id in seen:
@@ -639,7 +642,12 @@ class Dataset:
                 raise DatasetError(f"the localizer's retriever works at {r:g} m pixels, finer than the query's "
                                    f"{res:g} m pixels ({png.name}); pick a retriever resolution that is a "
                                    f"whole multiple of {res:g} m", **where)
-            if abs(f - round(f)) > 1e-6 or h % round(f) or w % round(f):
+            if abs(f - round(f)) > 1e-6:  # no whole number of query pixels makes one of its pixels
+                raise DatasetError(f"query {png.name} is {w} x {h} px at {res:g} m/px; the localizer's retriever "
+                                   f"works at {r:g} m pixels, not a whole number of query pixels: each retriever "
+                                   f"resolution (divided by its supersample) must be a whole multiple of {res:g} m "
+                                   f"(e.g. {res * max(1, round(f)):g} m)", **where)
+            if h % round(f) or w % round(f):
                 raise DatasetError(f"query {png.name} is {w} x {h} px at {res:g} m/px ({w * res:g} m x "
                                    f"{h * res:g} m); the localizer's retriever block-averages it to "
                                    f"{r:g} m pixels, so each edge must be a whole multiple of {r:g} m "
@@ -762,8 +770,24 @@ def _sensor_files(sensors: Mapping) -> list[tuple[str, str]]:
 
 
 # --- writer ----------------------------------------------------------------------------
+def plain_file_name(name: str, what: str) -> str:
+    """``name`` if it is one file name: with a '/' or '..' a writer's maps/NAME.png would land outside
+    maps/ (or the dataset: ``--name ../../x``), over someone's files, in a dataset its reader refuses."""
+    if (not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name
+            or "\0" in name):
+        raise ValueError(f"{what} {name!r} must be a plain file name (no '/', '\\' or '..')")
+    return name
+
+
+#: samples.jsonl while a DatasetWriter writes it: renamed when the writer closes without an error,
+#: so that a build killed halfway leaves no dataset that validates with part of its samples
+PARTIAL_SAMPLES = "samples.jsonl.part"
+
+
 class DatasetWriter:
-    """Write a dataset in format v1, one sample line at a time (flushed as it goes).
+    """Write a dataset in format v1, one sample line at a time (flushed as it goes, into
+    ``samples.jsonl.part``, which becomes ``samples.jsonl`` when the writer closes; left as it
+    is when the ``with`` block raises, e.g. on Ctrl-C).
 
     Examples
     --------
@@ -782,8 +806,11 @@ class DatasetWriter:
         head = self.header.to_dict()
         if allow_outside_paths:  # e.g. sensor files symlinked into the source data, not copied
             head["allow_outside_paths"] = True
+        # an old samples.jsonl goes first: beside maps and queries being rewritten it would be read
+        # as a finished dataset if this build stops halfway
+        (self.root / "samples.jsonl").unlink(missing_ok=True)
         (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
-        self._f = open(self.root / "samples.jsonl", "w", encoding="utf-8")
+        self._f = open(self.root / PARTIAL_SAMPLES, "w", encoding="utf-8")
         self._ids: set[str] = set()
 
     @staticmethod
@@ -795,6 +822,9 @@ class DatasetWriter:
             return
         if (root / "samples.jsonl").exists():
             raise FileExistsError(f"{root} already holds a dataset; pass overwrite=True to replace it")
+        if (root / PARTIAL_SAMPLES).exists():
+            raise FileExistsError(f"{root} holds a dataset whose writing did not finish ({PARTIAL_SAMPLES}); "
+                                  "pass overwrite=True to replace it")
         entries = sorted(p.name for p in root.iterdir())
         if entries:
             raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "
@@ -802,6 +832,7 @@ class DatasetWriter:
 
     def add_map(self, name: str, raster: MapRaster) -> str:
         """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""
+        plain_file_name(name, "map name")
         if tuple(raster.classes) != self.header.classes:
             raster = raster.with_classes(self.header.classes)
         rel = f"maps/{name}.png"
@@ -812,6 +843,7 @@ class DatasetWriter:
 
     def write_query(self, name: str, query: BEVRaster, *, write_valid: bool | None = None) -> tuple[str, str | None]:
         """Write queries/<name>.png (+ queries/<name>_valid.png when some pixels are unknown)."""
+        plain_file_name(name, "query name")
         if tuple(query.classes) != self.header.classes:
             query = query.with_classes(self.header.classes)
         rel = f"queries/{name}.png"
@@ -834,14 +866,19 @@ class DatasetWriter:
         self._f.flush()
 
     def close(self) -> None:
+        """Finish the dataset: ``samples.jsonl`` appears (complete) only now."""
         if not self._f.closed:
             self._f.close()
+            os.replace(self.root / PARTIAL_SAMPLES, self.root / "samples.jsonl")
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        elif not self._f.closed:  # unfinished: stays samples.jsonl.part, which no reader takes
+            self._f.close()
 
 
 # --- predictions -----------------------------------------------------------------------
@@ -1018,14 +1055,24 @@ class PredictionWriter:
     def write(self, pred: Prediction) -> None:
         if pred.id in self.digests:
             pred = replace(pred, extra={**pred.extra, DIGEST_KEY: self.digests[pred.id]})
-        self._f.write(json.dumps(pred.to_dict(), separators=(",", ":")) + "\n")
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        try:
+            self._f.write(json.dumps(pred.to_dict(), separators=(",", ":")) + "\n")
+            self._f.flush()
+            os.fsync(self._f.fileno())
+        except OSError as e:
+            raise self._named(e) from None
         self.done[pred.id] = pred
+
+    def _named(self, e: OSError) -> OSError:
+        """``e`` naming this file (a full disk said only "No space left on device")."""
+        return OSError(e.errno, f"{e.strerror or e} (the finished lines are kept; a re-run resumes)", str(self.path))
 
     def close(self) -> None:
         if not self._f.closed:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as e:  # the rest of a line that did not fit: repaired as a torn tail on resume
+                raise self._named(e) from None
 
     def __enter__(self):
         return self

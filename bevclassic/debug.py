@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import check_own_folder
+from ._io import check_own_folder, listed_files, remove_stale
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, heat,
@@ -196,6 +196,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
 
     out = Path(out)
     check_own_folder(out, "bundle.json", "localize bundle")
+    earlier = listed_files(out, "bundle.json")
     out.mkdir(parents=True, exist_ok=True)
     sample = dataset[sample_id]
     result = localizer.localize_sample(dataset, sample, reuse_window=False)
@@ -293,4 +294,6 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
     bundle["files"] = files
     (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n", encoding="utf-8")
+    remove_stale(out, earlier, files.values())  # an earlier bundle's pictures (another sample, aligner)
     return bundle
+

@@ -287,10 +287,16 @@ def _check_config(out: Path, record: dict) -> list[str]:
     if path.is_file():
         try:
             old = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError:
+            why = "" if isinstance(old, dict) else f"a JSON {type(old).__name__}, not an object"
+        except (ValueError, RecursionError) as e:  # torn, hand-edited, not text (UnicodeDecodeError)
+            old, why = None, f"not JSON: {type(e).__name__}"
+        if why:
             old = None
-        if not isinstance(old, dict):
-            old = None
+            pred = out / PREDICTIONS_FILE
+            if pred.is_file() and pred.stat().st_size:  # whose predictions are they? unknown: never mixed in
+                raise ConfigError(f"{path} cannot be read ({why}), so nothing tells which dataset and config "
+                                  f"wrote {pred.name}; resuming could mix results. Use a new --out folder (or "
+                                  f"delete {CONFIG_FILE} to take {pred.name} as this run's)")
         if old is not None and (old.get("localizer") != record["localizer"]
                                 or old.get("dataset") != record["dataset"]):
             raise ConfigError(f"{out} holds a run with a different dataset or localizer config "
@@ -379,9 +385,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         label = label or default_label
     label = label or "custom"
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
-    Localizer(cfg)  # unknown stages / stage options raise here, not inside a pool worker
-    if limit is not None and limit < 0:
-        raise ConfigError(f"limit must be >= 0, got {limit}")
+    from .mapindex import supports_map_index
+
+    # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
+    map_indexed = supports_map_index(Localizer(cfg).retriever)
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
+        raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
     out = Path(out)
@@ -398,6 +407,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     def tell(text: str) -> None:
         notes.append(text)
         note(text)
+
+    unusable = _unusable_index_cache(ds) if map_indexed else ""
+    if unusable:  # the index is then built in memory by each process, on every run: said, not silent
+        tell(unusable)
 
     with FolderLock(out) as lock:
         if lock.took_over_text:
@@ -468,6 +481,15 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
                            plots=plots, wall_s=wall, workers=workers, new=len(todo))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
+    # a sample that raised scores as a miss like a decline: without a word, a broken option or file
+    # reads as a bad localizer (every sample 0 %)
+    errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
+    if errors:
+        first = errors[0]
+        line = f" (predictions.jsonl:{first.source[1]})" if first.source else ""
+        tell(f"{len(errors)} of {len(samples)} sample(s) ended in an error, not a decline: they score as misses "
+             f"and are re-tried when this command runs again; first: {first.id}{line}: "
+             f"{' '.join(str(first.extra.get('reason', ''))[len(ERROR_PREFIX):].split())[:300]}")
     want = cfg.get("frames", 1)
     fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < want}
     if fewer:
@@ -475,6 +497,26 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
              f"localized with fewer (at most {max(fewer)}): their history is shorter")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
                    segmenters=segmenters, notes=tuple(notes))
+
+
+def _unusable_index_cache(ds: Dataset) -> str:
+    """Why the map index cache folder cannot be written ("" when it can): BEVCLASSIC_INDEX_CACHE
+    naming a file, a read-only dataset folder."""
+    from ._io import _nearest_existing
+    from .mapindex import cache_dir
+
+    folder = cache_dir(ds.root)
+    base = _nearest_existing(folder)
+    if folder.exists() and not folder.is_dir():
+        why = "it is a file"
+    elif not base.is_dir():
+        why = f"{base} is a file"
+    elif not os.access(base, os.W_OK | os.X_OK):
+        why = f"{base} is not writable"
+    else:
+        return ""
+    return (f"the map index cache {folder} cannot be written ({why}): each process builds the map index in memory, "
+            f"on every run (set BEVCLASSIC_INDEX_CACHE to a writable folder)")
 
 
 def available_cpus() -> int:
@@ -618,6 +660,11 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
         from .plots import write_plots
 
         pictures = write_plots(out, per_sample, preds)
+    from .plots import PLOT_FILES
+
+    for name in PLOT_FILES:  # an earlier call's plot (other samples; --no-plots now) would pass for this run's
+        if out / name not in pictures:
+            (out / name).unlink(missing_ok=True)
     files.append(write_report(out / REPORT_FILE, metrics, config=config, label=label,
                               dataset=str(ds.root), pictures=[p.name for p in pictures]))
     return files + pictures
@@ -628,8 +675,10 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
     o = metrics["splits"]["overall"]
     from .report import pct
 
-    rows = [("samples", str(o["n"])), ("localized (ok)", f"{o['n_ok']}"),
-            ("top-1x1", pct(o["top1x1"])), ("top-3x3", pct(o["top3x3"]))]
+    rows = [("samples", str(o["n"])), ("localized (ok)", f"{o['n_ok']}")]
+    if metrics.get("n_unscored"):  # "samples 0" alone read as nothing localized on a dataset without truth
+        rows.append(("no true pose", f"{metrics['n_unscored']} (localized, not scored: predictions.jsonl)"))
+    rows += [("top-1x1", pct(o["top1x1"])), ("top-3x3", pct(o["top3x3"]))]
     rows += [(f"Recall@{k} m", pct(v)) for k, v in o["recall_m"].items()]
     rows += [(f"heading@{k} deg", pct(v)) for k, v in o["heading_recall_deg"].items()]
     med = o["median_error_m"]

@@ -56,6 +56,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..config import check_options, option
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
 from ..grid import SearchGrid
 from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
@@ -468,6 +469,12 @@ def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion
     return out
 
 
+#: most headings one level sweeps (0.1 deg over 360: ~0.3 GB on a 3 x 3 block of 50 m cells)
+MAX_HEADINGS_PER_LEVEL = 3600
+#: widest blur of a level, metres (1e6 ran past a minute per sample)
+MAX_BLUR_M = 50.0
+
+
 @register("aligner", "correlation")
 class CorrelationAligner:
     """Rotation sweep + masked multi-class NCC, coarse to fine, sub-pixel and sub-degree."""
@@ -479,7 +486,7 @@ class CorrelationAligner:
         #: heading step of each level, degrees
         heading_steps_deg: tuple[float, ...] = (3.0, 1.0, 0.5)
         #: +- span swept around each heading seed at level 0 (when the candidate has seeds)
-        seed_span_deg: float = 9.0
+        seed_span_deg: float = option(9.0, ge=0.0, le=180.0)
         #: the best level-0 peak within this distance of the candidate's pose is refined to
         #: the last level whatever its rank (0 = no special treatment)
         seed_radius_m: float = 5.0
@@ -549,6 +556,20 @@ class CorrelationAligner:
                 raise ValueError(f"blur_m needs {n} values >= 0 (one per level) or none")
             if any(r <= 0 for r in self.resolutions) or any(s <= 0 for s in self.heading_steps_deg):
                 raise ValueError("resolutions and heading steps must be positive")
+            # each level holds a surface per heading it sweeps: unbounded, memory is (seed_span_deg=1e9
+            # made a 6.7e8-value offset array, 17 GB peak, for the 120 headings of a 3 deg step; 180
+            # sweeps every heading)
+            check_options(self, "aligner[correlation]")  # the option() ranges also for Config(...) built directly
+            steps = [float(s) for s in self.heading_steps_deg]
+            sweeps = [360.0 / steps[0]] + [2 * math.ceil(0.5 * p / s - 1e-9) + 1 for p, s in zip(steps, steps[1:])]
+            for li, n in enumerate(sweeps):
+                if n > MAX_HEADINGS_PER_LEVEL:
+                    raise ValueError(f"heading_steps_deg[{li}] = {steps[li]:g} sweeps {n:.0f} headings at level {li}, "
+                                     f"more than {MAX_HEADINGS_PER_LEVEL} (level 0 sweeps 360 / step, level i "
+                                     f"+-half of level i-1's step)")
+            if any(b > MAX_BLUR_M for b in self.blur_m):
+                raise ValueError(f"blur_m must be at most {MAX_BLUR_M:g} m (the query's radius: a wider blur erases "
+                                 f"it), got {list(self.blur_m)}")
             if self.shared_window_m < 0:
                 raise ValueError(f"shared_window_m must be >= 0, got {self.shared_window_m}")
             if not 0.0 <= self.seed_margin <= 1.0:
@@ -568,6 +589,10 @@ class CorrelationAligner:
                     raise ValueError(f"class_weights: unknown class {k!r}{hint} (classes: {', '.join(CLASSES)})")
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
                     raise ValueError(f"class_weights[{k!r}] must be a number >= 0, got {v!r}")
+            if not any(self.class_weights.get(c, 1.0) > 0 for c in CLASSES):
+                # every sample would decline with "best correlation 0.000 <= 0: the query does not match"
+                raise ValueError("class_weights: at least one class needs a positive weight (classes not named "
+                                 "weigh 1)")
 
     def __init__(self, config: "CorrelationAligner.Config"):
         self.config = config
