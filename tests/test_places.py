@@ -443,9 +443,16 @@ def test_bad_place_descriptor_options_raise():
             PyramidRetriever.Config(place_noise=bad)
     # built directly, a config still keeps its options' ranges (-5 pairs took every place but five)
     # headings beyond 720 only cost memory (3600 took 1.4 GB on a 500 m window)
-    with pytest.raises(ValueError, match=r"coarse_rotations must be in \[4, 720\], got 3600"):
+    with pytest.raises(ValueError, match=r"coarse_rotations: 3600 is out of range \(allowed: in \[4, 720\]\)"):
         PyramidRetriever.Config(coarse_rotations=3600)
     assert PyramidRetriever.Config(coarse_rotations=720).coarse_rotations == 720
+    # a local sweep's headings per pair are bounded too (fine_step_deg 0.01: 1001 headings, 3 GB on one
+    # sample); 181 are allowed, whichever of span and step makes them
+    with pytest.raises(ValueError, match=r"fine_span_deg / fine_step_deg sweep 1001 headings per pair, more than 181"):
+        PyramidRetriever.Config(fine_step_deg=0.01)
+    with pytest.raises(ValueError, match=r"final_span_deg / final_step_deg sweep 401 headings"):
+        PyramidRetriever.Config(final_step_deg=0.01)
+    assert PyramidRetriever.Config(fine_span_deg=90.0, fine_step_deg=1.0).fine_span_deg == 90.0
     for bad in ({"place_rescore_pairs": -5}, {"place_headings": -1}, {"place_candidates": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             PyramidRetriever.Config(**bad)

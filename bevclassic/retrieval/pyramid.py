@@ -240,6 +240,10 @@ class PyramidMapIndex:
 
 #: most coarse headings (memory grows with each; see PyramidRetriever.Config.__post_init__)
 MAX_COARSE_ROTATIONS = 720
+#: most headings one local search sweeps per pair (``2 span / step + 1``; the presets sweep 5): each
+#: heading is a rendered template and a slice of every pair's scores, so a tiny step asks for
+#: gigabytes (``fine_step_deg`` 0.01: 3 GB on one sample)
+MAX_LOCAL_HEADINGS = 181
 
 
 @register("retriever", "pyramid")
@@ -249,7 +253,7 @@ class PyramidRetriever:
     @dataclass
     class Config:
         coarse_resolution: float = 4.0
-        coarse_rotations: int = 36
+        coarse_rotations: int = option(36, ge=4, le=MAX_COARSE_ROTATIONS)
         fine_resolution: float = 2.0
         #: fine headings: +-fine_span_deg around each coarse heading in fine_step_deg steps
         fine_span_deg: float = 5.0
@@ -411,10 +415,9 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
-            # the coarse volume holds a map-sized surface per heading (~0.34 MB each on a 500 m window, far
-            # more on a city): 720 (0.5 deg, finer than a 4 m lattice can tell apart) bounds the memory
-            if not 4 <= self.coarse_rotations <= MAX_COARSE_ROTATIONS:
-                raise ValueError(f"coarse_rotations must be in [4, {MAX_COARSE_ROTATIONS}], got {self.coarse_rotations}")
+            # (coarse_rotations' range, MAX_COARSE_ROTATIONS: the coarse volume holds a map-sized surface
+            # per heading, ~0.34 MB each on a 500 m window and far more on a city; 720 = 0.5 deg, finer
+            # than a 4 m lattice can tell apart)
             if self.place_headings > self.coarse_rotations:
                 raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
                                  f"got {self.place_headings}")
@@ -426,6 +429,11 @@ class PyramidRetriever:
                          "final_separation_m", "fine_wide_search_m", "fine_wide_pairs"):
                 if getattr(self, name) < 0:
                     raise ValueError(f"{name} must be >= 0")
+            for span, step in (("fine_span_deg", "fine_step_deg"), ("final_span_deg", "final_step_deg")):
+                n = 2 * int(round(getattr(self, span) / getattr(self, step))) + 1
+                if n > MAX_LOCAL_HEADINGS:
+                    raise ValueError(f"{span} / {step} sweep {n} headings per pair, more than {MAX_LOCAL_HEADINGS}; "
+                                     f"use a coarser {step}")
             for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")
