@@ -52,13 +52,47 @@ def retriever_identity(retriever) -> dict:
     return {"class": f"{type(retriever).__module__}.{type(retriever).__qualname__}", "config": conf}
 
 
+#: (raster, sidecar) path -> (their stat signatures, the hash state after their bytes), so that a
+#: run asking for the key of the same map per sample reads and hashes it once (a 25 km^2 town's
+#: 3 MB PNG: 2.5 ms a sample); a few maps at a time, the oldest dropped
+_FILE_HASHES: dict[tuple[str, str], tuple[tuple, Any]] = {}
+_FILE_HASHES_MAX = 16
+
+
+def _signature(path: Path) -> tuple | None:
+    """What changes when a file's bytes may have: size, modification and change times (ns), inode
+    and device (``ctime`` cannot be set back by a copy that keeps the times); None when absent."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev)
+
+
+def _files_hash(png: Path, sidecar: Path):
+    """The SHA-256 state after the raster's and the sidecar's bytes (or ``<none>``), each followed
+    by a NUL; reused while neither file's :func:`_signature` changes."""
+    key = (str(png.resolve()), str(sidecar.resolve()))
+    sig = (_signature(png), _signature(sidecar))
+    got = _FILE_HASHES.get(key)
+    if got is not None and got[0] == sig:
+        return got[1].copy()
+    h = hashlib.sha256()
+    for part in (png, sidecar):
+        h.update(part.read_bytes() if part.is_file() else b"<none>")
+        h.update(b"\0")
+    if (_signature(png), _signature(sidecar)) == sig:  # not rewritten while it was read
+        _FILE_HASHES.pop(key, None)
+        _FILE_HASHES[key] = (sig, h.copy())
+        while len(_FILE_HASHES) > _FILE_HASHES_MAX:
+            _FILE_HASHES.pop(next(iter(_FILE_HASHES)))
+    return h
+
+
 def index_key(map_png: str | Path, classes, retriever) -> str:
     """SHA-256 of the map's raster and sidecar bytes, classes, retriever config and version."""
     png = Path(map_png)
-    h = hashlib.sha256()
-    for part in (png, png.with_suffix(".json")):
-        h.update(part.read_bytes() if part.is_file() else b"<none>")
-        h.update(b"\0")
+    h = _files_hash(png, png.with_suffix(".json"))
     h.update(json.dumps({"classes": list(classes), "retriever": retriever_identity(retriever),
                          "version": INDEX_VERSION}, sort_keys=True, default=str).encode())
     return h.hexdigest()

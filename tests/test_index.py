@@ -185,3 +185,42 @@ def test_query_options_leave_the_map_index_and_its_key_alone(tmp_path, town, bui
                  {"channels": {"drivable_area": 1.0}}):
         assert MI.index_key(png, ["a"], PyramidRetriever(PyramidRetriever.Config(**opts))) != \
             MI.index_key(png, ["a"], r), opts
+
+
+def test_index_key_hashes_the_map_bytes_once_and_sees_every_rewrite(tmp_path, monkeypatch):
+    """The key of one map asked for per sample reads the map once; it equals the SHA-256 of the
+    raster and sidecar bytes, classes, configuration and version, and a rewrite of the map (same
+    size, same second) or of its sidecar gives the new bytes' key at once."""
+    import hashlib
+    import json
+
+    png, side = tmp_path / "m.png", tmp_path / "m.json"
+    png.write_bytes(b"A" * 1000)
+    r = PyramidRetriever()
+
+    def plain():  # the key's definition, written out
+        h = hashlib.sha256()
+        for part in (png, side):
+            h.update(part.read_bytes() if part.is_file() else b"<none>")
+            h.update(b"\0")
+        h.update(json.dumps({"classes": ["x"], "retriever": MI.retriever_identity(r), "version": MI.INDEX_VERSION},
+                            sort_keys=True, default=str).encode())
+        return h.hexdigest()
+
+    first = MI.index_key(png, ["x"], r)
+    assert first == plain()
+    reads = []
+    real = type(png).read_bytes
+    monkeypatch.setattr(type(png), "read_bytes", lambda self: reads.append(self) or real(self))
+    assert MI.index_key(png, ["x"], r) == first and reads == []  # served from the memo
+    png.write_bytes(b"B" * 1000)  # same size, within the same second
+    assert MI.index_key(png, ["x"], r) == plain() != first
+    side.write_text('{"crs": "EPSG:32633"}')
+    with_side = MI.index_key(png, ["x"], r)
+    assert with_side == plain()
+    side.unlink()
+    assert MI.index_key(png, ["x"], r) == plain() != with_side
+    for i in range(MI._FILE_HASHES_MAX + 5):  # a few maps at a time
+        (tmp_path / f"k{i}.png").write_bytes(bytes([i]))
+        MI.index_key(tmp_path / f"k{i}.png", ["x"], r)
+    assert len(MI._FILE_HASHES) <= MI._FILE_HASHES_MAX
