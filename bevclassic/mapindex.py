@@ -57,6 +57,10 @@ def retriever_identity(retriever) -> dict:
 #: 3 MB PNG: 2.5 ms a sample); a few maps at a time, the oldest dropped
 _FILE_HASHES: dict[tuple[str, str], tuple[tuple, Any]] = {}
 _FILE_HASHES_MAX = 16
+#: a file modified less than this long before it was hashed is not memoised (git's "racy clean"
+#: rule): where the file system's clock ticks coarsely (ext4 on older kernels, NFS: ~4 ms to 1 s),
+#: a same-size rewrite within one tick keeps every stat field, and the memo would serve the old key
+_RACY_S = 2.0
 
 
 def _signature(path: Path) -> tuple | None:
@@ -77,11 +81,15 @@ def _files_hash(png: Path, sidecar: Path):
     got = _FILE_HASHES.get(key)
     if got is not None and got[0] == sig:
         return got[1].copy()
+    import time
+
     h = hashlib.sha256()
     for part in (png, sidecar):
         h.update(part.read_bytes() if part.is_file() else b"<none>")
         h.update(b"\0")
-    if (_signature(png), _signature(sidecar)) == sig:  # not rewritten while it was read
+    settled = time.time_ns() - int(_RACY_S * 1e9)
+    if (_signature(png), _signature(sidecar)) == sig and all(x is None or x[1] < settled and x[2] < settled for x in sig):
+        # not rewritten while it was read, and older than a clock tick of any file system
         _FILE_HASHES.pop(key, None)
         _FILE_HASHES[key] = (sig, h.copy())
         while len(_FILE_HASHES) > _FILE_HASHES_MAX:

@@ -196,6 +196,8 @@ def test_index_key_hashes_the_map_bytes_once_and_sees_every_rewrite(tmp_path, mo
 
     png, side = tmp_path / "m.png", tmp_path / "m.json"
     png.write_bytes(b"A" * 1000)
+    # a file younger than _RACY_S is never memoised: these count as settled (written long ago)
+    monkeypatch.setattr(MI, "_RACY_S", -3600.0)
     r = PyramidRetriever()
 
     def plain():  # the key's definition, written out
@@ -213,13 +215,24 @@ def test_index_key_hashes_the_map_bytes_once_and_sees_every_rewrite(tmp_path, mo
     real = type(png).read_bytes
     monkeypatch.setattr(type(png), "read_bytes", lambda self: reads.append(self) or real(self))
     assert MI.index_key(png, ["x"], r) == first and reads == []  # served from the memo
-    png.write_bytes(b"B" * 1000)  # same size, within the same second
+    png.write_bytes(b"B" * 1000)  # same size
     assert MI.index_key(png, ["x"], r) == plain() != first
     side.write_text('{"crs": "EPSG:32633"}')
     with_side = MI.index_key(png, ["x"], r)
     assert with_side == plain()
     side.unlink()
     assert MI.index_key(png, ["x"], r) == plain() != with_side
+    # a file system whose clock ticks coarsely (whole seconds here): a same-size rewrite within one tick
+    # keeps every stat field, so a file younger than _RACY_S is hashed again on every call
+    monkeypatch.setattr(MI, "_RACY_S", 2.0)
+    fine = MI._signature
+    monkeypatch.setattr(MI, "_signature", lambda path: None if (x := fine(path)) is None else
+                        (x[0], x[1] // 10**9 * 10**9, x[2] // 10**9 * 10**9, *x[3:]))
+    png.write_bytes(b"C" * 1000)
+    young = MI.index_key(png, ["x"], r)
+    png.write_bytes(b"D" * 1000)  # within the same second, nearly always
+    assert MI.index_key(png, ["x"], r) == plain() != young
+    monkeypatch.setattr(MI, "_RACY_S", -3600.0)
     for i in range(MI._FILE_HASHES_MAX + 5):  # a few maps at a time
         (tmp_path / f"k{i}.png").write_bytes(bytes([i]))
         MI.index_key(tmp_path / f"k{i}.png", ["x"], r)
