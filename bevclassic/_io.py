@@ -50,6 +50,21 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where the system says it (Linux), else by
+    setting and restoring it."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Replace ``path`` with ``data`` so that a reader (or a crash) sees the old file or the
     new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder."""
@@ -58,11 +73,12 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     try:
         # mkstemp makes the file private (0600): metrics.json, config.json and a rewritten
         # predictions.jsonl of a shared run folder were unreadable by the team. The replaced
-        # file's own mode, else 0644 (as the map index cache; reading the umask would change it)
+        # file's own mode, else what open() would give a new file (0666 less the umask), like the
+        # run's other files
         try:
             mode = path.stat().st_mode & 0o777
         except OSError:
-            mode = 0o644
+            mode = 0o666 & ~_umask()
         os.chmod(tmp, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)

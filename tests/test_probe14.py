@@ -544,7 +544,8 @@ def test_dataset_res_that_cuts_no_whole_query_is_a_usage_line_before_the_map_is_
 
 
 # --- files rewritten atomically are as readable as the others ----------------------------------------
-def test_atomically_written_run_files_are_not_private(tmp_path):
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_atomically_written_run_files_are_as_private_as_the_others(tmp_path, umask):
     import os
     import stat
 
@@ -552,10 +553,15 @@ def test_atomically_written_run_files_are_not_private(tmp_path):
 
     ds = _planted(tmp_path, n=2)
     out = tmp_path / "run"
-    assert main(["eval", str(ds), "--out", str(out), "-q", "--no-plots", *PLANTED_SET]) == 0
-    # before: config.json and metrics.json were 0600 (mkstemp's), the other files 0644
-    for name in ("config.json", "metrics.json", "predictions.jsonl"):
-        assert stat.S_IMODE(os.stat(out / name).st_mode) & 0o044 == 0o044, name
+    old = os.umask(umask)
+    try:
+        assert main(["eval", str(ds), "--out", str(out), "-q", "--no-plots", *PLANTED_SET]) == 0
+    finally:
+        os.umask(old)
+    # before: config.json and metrics.json were 0600 (mkstemp's) beside 0644 files; then 0644 whatever
+    # the umask (world-readable under umask 077 beside private predictions): now the umask's, as open()
+    for name in ("config.json", "metrics.json", "predictions.jsonl", "report.md"):
+        assert stat.S_IMODE(os.stat(out / name).st_mode) == 0o666 & ~umask, name
     f = tmp_path / "x.txt"
     f.write_text("a")
     os.chmod(f, 0o640)
