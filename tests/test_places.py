@@ -452,6 +452,9 @@ def test_bad_place_descriptor_options_raise():
         PyramidRetriever.Config(fine_step_deg=0.01)
     with pytest.raises(ValueError, match=r"final_span_deg / final_step_deg sweep 401 headings"):
         PyramidRetriever.Config(final_step_deg=0.01)
+    # a step so small the ratio is inf: refused the same way, not an OverflowError traceback
+    with pytest.raises(ValueError, match=r"fine_span_deg / fine_step_deg sweep inf headings"):
+        PyramidRetriever.Config(fine_step_deg=1e-320)
     assert PyramidRetriever.Config(fine_span_deg=90.0, fine_step_deg=1.0).fine_span_deg == 90.0
     for bad in ({"place_rescore_pairs": -5}, {"place_headings": -1}, {"place_candidates": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):

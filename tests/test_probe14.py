@@ -138,6 +138,8 @@ def test_index_out_folder_or_file_mismatch_is_refused_before_building(tmp_path, 
     ("aligner.options.heading_steps_deg=[1e-6,1,0.5]",
      r"heading_steps_deg\[0\] = 1e-06 sweeps 360000000 headings at level 0, more than 3600"),
     ("aligner.options.heading_steps_deg=[3,1e-4,0.5]", r"heading_steps_deg\[1\] = 0.0001 sweeps 30001 headings"),
+    # a ratio too large for any int (before this check's float form: an OverflowError traceback)
+    ("aligner.options.heading_steps_deg=[3,1e-320,0.5]", r"heading_steps_deg\[1\] = .* sweeps inf headings"),
     # before: past a minute for one sample
     ("aligner.options.blur_m=[1e6,0,0]", r"blur_m must be at most 50 m"),
     # before: ~0.47 MB per rotation (2880: 1.5 GB, 46 s on one 800 m town sample; 1e5 would need ~47 GB)
@@ -284,7 +286,7 @@ def test_a_map_of_one_sample_is_indexed_in_memory_not_saved_to_the_cache(tmp_pat
 
 
 # --- Argoverse 2 map points: numbers only ---------------------------------------------------------
-@pytest.mark.parametrize("value", ["5294.97", True, float("nan")])
+@pytest.mark.parametrize("value", ["5294.97", True, float("nan"), 10 ** 400])
 def test_av2_map_coordinates_must_be_finite_numbers_naming_the_point(tmp_path, capsys, value):
     from bevclassic.errors import InputError
     from bevclassic.vector.av2 import read_av2_map

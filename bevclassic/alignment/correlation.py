@@ -561,10 +561,12 @@ class CorrelationAligner:
             # sweeps every heading)
             check_options(self, "aligner[correlation]")  # the option() ranges also for Config(...) built directly
             steps = [float(s) for s in self.heading_steps_deg]
-            sweeps = [360.0 / steps[0]] + [2 * math.ceil(0.5 * p / s - 1e-9) + 1 for p, s in zip(steps, steps[1:])]
+            # (float ratios first: a step of 1e-320 makes them inf, which no int holds)
+            sweeps = [360.0 / steps[0]] + [2 * (0.5 * p / s) + 1 for p, s in zip(steps, steps[1:])]
             for li, n in enumerate(sweeps):
-                if n > MAX_HEADINGS_PER_LEVEL:
-                    raise ValueError(f"heading_steps_deg[{li}] = {steps[li]:g} sweeps {n:.0f} headings at level {li}, "
+                if n > MAX_HEADINGS_PER_LEVEL + 2:  # + 2: the level's ceil of its half sweep
+                    raise ValueError(f"heading_steps_deg[{li}] = {steps[li]:g} sweeps "
+                                     f"{f'{n:.0f}' if n < 1e15 else f'{n:.3g}'} headings at level {li}, "
                                      f"more than {MAX_HEADINGS_PER_LEVEL} (level 0 sweeps 360 / step, level i "
                                      f"+-half of level i-1's step)")
             if any(b > MAX_BLUR_M for b in self.blur_m):

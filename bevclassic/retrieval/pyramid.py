@@ -430,10 +430,12 @@ class PyramidRetriever:
                 if getattr(self, name) < 0:
                     raise ValueError(f"{name} must be >= 0")
             for span, step in (("fine_span_deg", "fine_step_deg"), ("final_span_deg", "final_step_deg")):
-                n = 2 * int(round(getattr(self, span) / getattr(self, step))) + 1
-                if n > MAX_LOCAL_HEADINGS:
-                    raise ValueError(f"{span} / {step} sweep {n} headings per pair, more than {MAX_LOCAL_HEADINGS}; "
-                                     f"use a coarser {step}")
+                # the float ratio first: a step of 1e-320 makes it inf, which no int holds
+                half = getattr(self, span) / getattr(self, step)
+                if half > MAX_LOCAL_HEADINGS // 2 + 0.5:
+                    n = 2 * half + 1
+                    raise ValueError(f"{span} / {step} sweep {f'{n:.0f}' if n < 1e15 else f'{n:.3g}'} headings per "
+                                     f"pair, more than {MAX_LOCAL_HEADINGS}; use a coarser {step}")
             for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")

@@ -24,7 +24,12 @@ def require_key(d: Any, key: str, *, file, where: str) -> Any:
 
 def finite_number(v: Any) -> bool:
     """A JSON number that is a coordinate: not a string, not a boolean, not NaN or infinite."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer of hundreds of digits: no float holds it
+        return False
 
 
 def xy_list(points: Any, *, file, key: str) -> list[tuple[float, float]]:
