@@ -770,12 +770,15 @@ def _sensor_files(sensors: Mapping) -> list[tuple[str, str]]:
 
 
 # --- writer ----------------------------------------------------------------------------
-def plain_file_name(name: str, what: str) -> str:
-    """``name`` if it is one file name: with a '/' or '..' a writer's maps/NAME.png would land outside
-    maps/ (or the dataset: ``--name ../../x``), over someone's files, in a dataset its reader refuses."""
-    if (not isinstance(name, str) or not name or name in (".", "..") or "/" in name or "\\" in name
-            or "\0" in name):
-        raise ValueError(f"{what} {name!r} must be a plain file name (no '/', '\\' or '..')")
+def inner_file_name(name: str, what: str) -> str:
+    """``name`` if it names a file inside a writer's folder: one name or a relative path of names
+    (``log1/000123``, a subfolder as before). An absolute path or a '..', '.' or empty part would land
+    outside maps/ or queries/ (or the dataset: ``--name ../../x``), over someone's files, in a dataset
+    its reader refuses; a '\\' is a separator on one system and a character on another."""
+    parts = name.split("/") if isinstance(name, str) else [""]
+    if any(p in ("", ".", "..") for p in parts) or "\\" in name or "\0" in name:
+        raise ValueError(f"{what} {name!r} must name a file inside the dataset's folder "
+                         f"(names joined by '/', none of them '..' or '.', not absolute, no '\\')")
     return name
 
 
@@ -832,7 +835,7 @@ class DatasetWriter:
 
     def add_map(self, name: str, raster: MapRaster) -> str:
         """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""
-        plain_file_name(name, "map name")
+        inner_file_name(name, "map name")
         if tuple(raster.classes) != self.header.classes:
             raster = raster.with_classes(self.header.classes)
         rel = f"maps/{name}.png"
@@ -843,7 +846,7 @@ class DatasetWriter:
 
     def write_query(self, name: str, query: BEVRaster, *, write_valid: bool | None = None) -> tuple[str, str | None]:
         """Write queries/<name>.png (+ queries/<name>_valid.png when some pixels are unknown)."""
-        plain_file_name(name, "query name")
+        inner_file_name(name, "query name")
         if tuple(query.classes) != self.header.classes:
             query = query.with_classes(self.header.classes)
         rel = f"queries/{name}.png"

@@ -83,12 +83,14 @@ def test_an_interrupted_dataset_build_leaves_no_samples_jsonl_and_says_so(tmp_pa
     assert len(Dataset(root)) == 5 and not (root / "samples.jsonl.part").exists()
 
 
-# --- a name with '/' or '..' never writes outside the dataset ------------------------------------
+# --- a name with '..' or absolute never writes outside the dataset ------------------------------------
 def test_from_map_name_with_dot_dot_is_refused_before_anything_is_written(tmp_path, capsys):
     import pytest
 
     from bevclassic.dataset import DatasetWriter
-    from bevclassic.raster import MapRaster
+    from bevclassic.geometry import Pose2D
+    from bevclassic.raster import MapRaster, render_query
+    from test_retrieval import toy_town
 
     gj = tmp_path / "sq.geojson"
     gj.write_text(json.dumps({"type": "FeatureCollection", "features": [{
@@ -99,13 +101,18 @@ def test_from_map_name_with_dot_dot_is_refused_before_anything_is_written(tmp_pa
     # in a dataset its own validate refused ("leads outside the dataset folder")
     assert main(["dataset", "from-map", str(gj), "--samples", "1", "--out", str(out),
                  "--name", "../../../outside"]) == 2
-    assert "--name '../../../outside' must be a plain file name" in capsys.readouterr().err
+    assert "--name '../../../outside' must name a file inside the dataset's folder" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["sq.geojson"]
     with DatasetWriter(tmp_path / "w") as w:
-        with pytest.raises(ValueError, match=r"query name 'x/y' must be a plain file name"):
-            w.write_query("x/y", None)
-        with pytest.raises(ValueError, match=r"map name '\.\.' must be a plain file name"):
+        for bad in ("x/../../y", "/abs", "a//b", "a\\b", "./a"):
+            with pytest.raises(ValueError, match=r"query name .* must name a file inside the dataset's folder"):
+                w.write_query(bad, None)
+        with pytest.raises(ValueError, match=r"map name '\.\.' must name a file inside"):
             w.add_map("..", MapRaster.__new__(MapRaster))
+        # a subfolder inside queries/ stays allowed, as before (log1/000123)
+        q = render_query(toy_town(), Pose2D(200.0, 200.0, 0.0))
+        rel, _ = w.write_query("log1/000123", q)
+        assert rel == "queries/log1/000123.png" and (tmp_path / "w" / rel).is_file()
 
 
 # --- index --out: a folder where a file is meant (and the reverse) is said before building ------

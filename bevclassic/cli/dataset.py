@@ -92,10 +92,10 @@ def run(args) -> int:
                 print("bevclassic dataset from-map: error: --samples must be >= 1", file=sys.stderr)
                 return 2
             if args.name is not None:  # before the map is read and rendered
-                from ..dataset import plain_file_name
+                from ..dataset import inner_file_name
 
                 try:
-                    plain_file_name(args.name, "--name")
+                    inner_file_name(args.name, "--name")
                 except ValueError as e:
                     print(f"bevclassic dataset from-map: error: {e}", file=sys.stderr)
                     return 2
