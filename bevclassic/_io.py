@@ -148,6 +148,20 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
                          "use a new or empty folder", file=path)
 
 
+def check_own_file(path: str | Path, looks_ours, what: str, *, option: str = "--out") -> None:
+    """Refuse to replace an existing, non-empty file that ``looks_ours(path)`` does not recognise
+    as one this command wrote (``what``: "a table eval-compare wrote"): an ``--out`` that names a
+    run's predictions.jsonl or a dataset's samples.jsonl must not be written over. An empty file
+    is replaced (nothing is lost). Raises :class:`InputError` naming the file."""
+    path = Path(path)
+    try:
+        ours = not path.is_file() or path.stat().st_size == 0 or looks_ours(path)
+    except (OSError, ValueError):
+        ours = False
+    if not ours:
+        raise InputError(f"exists and is not {what}: not overwritten; pick another {option}", file=path)
+
+
 def listed_files(folder: str | Path, marker: str) -> set[str]:
     """The file names that ``folder/marker`` (the JSON record a command wrote there last) lists
     under ``"files"`` (a list or the values of a mapping): the files its earlier run wrote. Plain

@@ -347,18 +347,29 @@ def test_map_render_never_overwrites_the_map_it_reads_or_a_json_that_is_no_sidec
     notes.write_text('{"mine": true}')
     assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1",
                  "--out", str(tmp_path / "notes.png")]) == 1
-    assert "notes.json, the sidecar of --out, exists and is not a map sidecar: not overwritten" in capsys.readouterr().err
+    assert "exists and is not a map sidecar (the sidecar of --out, notes.json): not overwritten" in capsys.readouterr().err
     assert notes.read_text() == '{"mine": true}'
     photo = tmp_path / "photo.png"
     photo.write_bytes(b"\x89PNG my picture")
     # before: overwritten with the raster (and photo_preview.png written beside it)
     assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(photo)]) == 1
-    assert "exists and is not a base map (no sidecar photo.json beside it): not overwritten" in capsys.readouterr().err
+    assert ("exists and is not a base map or its preview (no sidecar photo.json beside it): not overwritten"
+            in capsys.readouterr().err)
     assert photo.read_bytes() == b"\x89PNG my picture"
     out = tmp_path / "r.png"
     for _ in range(2):  # its own sidecar is rewritten on a second render
         assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(out)]) == 0
     assert json.loads(out.with_suffix(".json").read_text())["resolution_m"] == 1.0
+    # a render stopped after its sidecar (no PNG yet), or with its sidecar empty: the next one replaces them
+    out.unlink()
+    assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(out)]) == 0
+    out.with_suffix(".json").write_text("")
+    assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(out)]) == 0
+    assert out.is_file() and json.loads(out.with_suffix(".json").read_text())["resolution_m"] == 1.0
+    # someone's picture under the preview's name, beside no sidecar, is kept
+    (tmp_path / "q_preview.png").write_bytes(b"\x89PNG mine")
+    assert main(["map", "render", str(src), "--format", "nuscenes", "--res", "1", "--out", str(tmp_path / "q.png")]) == 1
+    assert (tmp_path / "q_preview.png").read_bytes() == b"\x89PNG mine" and not (tmp_path / "q.png").exists()
 
 
 # --- eval-compare --out replaces only a table of its own --------------------------------------------
@@ -386,8 +397,16 @@ def test_train_retriever_out_never_overwrites_a_file_that_is_no_model(tmp_path, 
     notes.write_text("mine")
     # before: trained, then torch.save replaced notes.txt with the model
     assert main(["train-retriever", str(ds), "--out", str(notes), "--epochs", "1"]) == 1
-    assert f"{notes}: exists and is not a model file: not overwritten" in capsys.readouterr().err
+    assert f"{notes}: exists and is not a model file (torch.save's archive): not overwritten" in capsys.readouterr().err
     assert notes.read_text() == "mine"
+    # a zip that is not torch's (a numpy .npz) is someone's too: it passed the first check
+    import numpy as np
+
+    npz = tmp_path / "mine.npz"
+    np.savez(npz, a=np.arange(3))
+    before = npz.read_bytes()
+    assert main(["train-retriever", str(ds), "--out", str(npz), "--epochs", "1"]) == 1
+    assert "exists and is not a model file" in capsys.readouterr().err and npz.read_bytes() == before
 
 
 def test_api_localize_says_what_localizer_must_be(tmp_path):

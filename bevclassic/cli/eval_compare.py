@@ -21,17 +21,15 @@ def run(args) -> int:
 
     if args.out:  # before any work; only a table of ours is replaced (it overwrote any file:
         # a run's predictions.jsonl, a dataset's samples.jsonl)
-        from .._io import check_out_file
+        from .._io import check_out_file, check_own_file
         from ..errors import InputError
 
+        def ours(path: Path) -> bool:
+            with open(path, "rb") as f:
+                return f.read(len(_HEAD)) == _HEAD
+
         try:
-            out = check_out_file(args.out)
-            if out.is_file() and out.stat().st_size:
-                with open(out, "rb") as f:
-                    head = f.read(len(_HEAD))
-                if head != _HEAD:
-                    raise InputError("exists and is not a table eval-compare wrote (those start with 'Split: '): "
-                                     "not overwritten; pick another --out", file=out)
+            check_own_file(check_out_file(args.out), ours, "a table eval-compare wrote (those start with 'Split: ')")
         except InputError as e:
             print(f"bevclassic eval-compare: error: {e}", file=sys.stderr)
             return 1

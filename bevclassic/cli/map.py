@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from .._io import check_out_file
+from .._io import atomic_write_text, check_out_file, check_own_file
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
 MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
@@ -58,17 +58,19 @@ def _check_render_outputs(args) -> None:
         if p.exists() and src.exists() and os.path.samefile(p, src):
             raise InputError(f"writing {p.name} would overwrite the map being read; pick another --out name "
                              f"(e.g. {out.with_name(out.stem + '_raster.png')})", file=out)
-    if side.exists():  # a sidecar of an earlier render is rewritten; any other JSON file is kept
-        try:
-            d = json.loads(side.read_text(encoding="utf-8-sig")) if side.stat().st_size < 2 ** 20 else None
-        except (OSError, ValueError, RecursionError):
-            d = None
-        if not (isinstance(d, dict) and "resolution_m" in d and "bounds" in d):
-            raise InputError(f"{side.name}, the sidecar of --out, exists and is not a map sidecar: not overwritten; "
-                             "pick another --out name", file=side)
-    elif out.exists():  # a base map has its sidecar: a PNG without one is someone's picture
-        raise InputError(f"exists and is not a base map (no sidecar {side.name} beside it): not overwritten; "
-                         "pick another --out name", file=out)
+    def is_sidecar(path: Path) -> bool:
+        d = json.loads(path.read_text(encoding="utf-8-sig")) if path.stat().st_size < 2 ** 20 else None
+        return isinstance(d, dict) and "resolution_m" in d and "bounds" in d
+
+    # a sidecar of an earlier render is rewritten (an empty one too: a render stopped while writing it);
+    # any other JSON file is kept
+    check_own_file(side, is_sidecar, f"a map sidecar (the sidecar of --out, {side.name})", option="--out name")
+    # the sidecar is written first: a base map (or a render stopped before its PNG) has one, a PNG
+    # or a preview without one is someone's picture
+    ours = side.is_file()
+    for p in outputs[:1] + outputs[2:]:
+        check_own_file(p, lambda _: ours, f"a base map or its preview (no sidecar {side.name} beside it)",
+                       option="--out name")
 
 
 def run(args) -> int:
@@ -102,12 +104,15 @@ def run(args) -> int:
     raster = rasterize(vmap, frame)
     dt = time.process_time() - t0
     out = Path(args.out)
-    write_bitmask_png(out, raster.layers)
     side = {"resolution_m": frame.resolution, "bounds": list(frame.bounds), "classes": list(raster.classes),
             "frame": vmap.frame, "source": str(args.map), "repairs": list(vmap.repairs)}
     if vmap.projection is not None:
         side["projection"] = vmap.projection.to_json()
-    out.with_suffix(".json").write_text(json.dumps(side, indent=1) + "\n")
+    # the sidecar first and whole (a render stopped after it leaves a sidecar and no PNG, which the
+    # next render replaces; a PNG without its sidecar would be refused as someone's picture)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out.with_suffix(".json"), json.dumps(side, indent=1) + "\n")
+    write_bitmask_png(out, raster.layers)
     h, w = frame.shape
     print(f"wrote {out} ({w} x {h} px at {frame.resolution} m/px, bounds {list(frame.bounds)}) "
           f"in {dt:.2f} s CPU")

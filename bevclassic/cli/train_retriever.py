@@ -59,13 +59,25 @@ def _config(args):
 
 
 def run(args) -> int:
-    out = check_out_file(args.out)  # before training, not after it
-    if out.is_file() and out.stat().st_size:
-        with open(out, "rb") as f:  # torch.save writes a zip archive: anything else is someone's file
-            if f.read(4) != b"PK\x03\x04":
-                print(f"bevclassic train-retriever: error: {out}: exists and is not a model file: not "
-                      "overwritten; pick another --out", file=sys.stderr)
-                return 1
+    from .._io import check_own_file
+    from ..errors import InputError
+
+    def ours(path: Path) -> bool:
+        # torch.save writes a zip archive holding ARCHIVE/data.pkl: any other file (a numpy .npz is a
+        # zip too) is someone's
+        import zipfile
+
+        try:
+            with zipfile.ZipFile(path) as z:
+                return any(n.endswith("/data.pkl") or n == "data.pkl" for n in z.namelist())
+        except zipfile.BadZipFile:
+            return False
+
+    try:  # before training, not after it
+        check_own_file(check_out_file(args.out), ours, "a model file (torch.save's archive)")
+    except InputError as e:
+        print(f"bevclassic train-retriever: error: {e}", file=sys.stderr)
+        return 1
     from .._optional import require
     from ..errors import ConfigError
 
