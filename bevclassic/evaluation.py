@@ -74,6 +74,8 @@ class EvalRun:
     retried: int = 0  # of ``new``: samples whose earlier line was an error, run again
     segmenters: dict = field(default_factory=dict)  # segmenter -> samples of the run it serves
     notes: tuple[str, ...] = ()  # things the caller may want to tell the user
+    errors: int = 0   # samples of the run whose line is an error (raised), not a decline
+    samples: int = 0  # samples of the run (after ``limit``)
 
 
 def _round(v: float, nd: int = 5):
@@ -496,7 +498,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         tell(f"frames={want}, but {sum(fewer.values())} of {sum(metrics['frames_used'].values())} sample(s) were "
              f"localized with fewer (at most {max(fewer)}): their history is shorter")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
-                   segmenters=segmenters, notes=tuple(notes))
+                   segmenters=segmenters, notes=tuple(notes), errors=len(errors), samples=len(samples))
 
 
 def _unusable_index_cache(ds: Dataset) -> str:

@@ -30,6 +30,13 @@ def test_eval_says_how_many_samples_ended_in_an_error_and_names_the_first(tmp_pa
     assert "1 of 8 sample(s) ended in an error, not a decline" in err
     assert f"first: s001 (predictions.jsonl:{line}): " in err and "s001.png" in err
     assert "re-tried when this command runs again" in err
+    # every sample an error (a broken option or install): exit 1, so that a script does not read it as a run
+    for q in (ds / "queries").glob("s*.png"):
+        q.unlink()
+    out2 = tmp_path / "run2"
+    assert main(["eval", str(ds), "--out", str(out2), "--quiet", "--no-plots", *PLANTED_SET]) == 1
+    assert "8 of 8 sample(s) ended in an error" in capsys.readouterr().err
+    assert main(["eval", str(ds), "--out", str(out2), "--quiet", "--no-plots", "--json", *PLANTED_SET]) == 1
 
 
 # --- plots of an earlier call do not pass for this one's -----------------------------------------

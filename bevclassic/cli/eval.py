@@ -120,9 +120,15 @@ def run(args) -> int:
                           "results": dict(rows)}, indent=2))
         say(head)
         say(seg)
-        return 0
+        return _status(result)
     print(head)
     print(seg)
     print_table(rows)
     print(f"report: {result.out / 'report.md'}")
-    return 0
+    return _status(result)
+
+
+def _status(result) -> int:
+    """1 when every sample ended in an error (a broken option, file or install: a script must not
+    read the run as a finished one), else 0; the samples that errored are said above either way."""
+    return 1 if result.samples and result.errors == result.samples else 0
