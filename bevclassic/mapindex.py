@@ -218,11 +218,21 @@ def cache_file(folder: str | Path, map_rel: str, key: str) -> Path:
     return Path(folder) / f"{Path(map_rel).stem}-{key[:20]}.npz"
 
 
+#: an index of a map that serves one sample of a dataset with several maps is kept in memory only
+#: when it holds at most this much (a 500 m crop's: 17 MB; a 25 km^2 city's: 1.3 GB, which is saved)
+UNSAVED_MAX_BYTES = 256 * 2 ** 20
+
+
+def _nbytes(index) -> int:
+    return sum(int(np.asarray(a).nbytes) for a in index.arrays().values())
+
+
 class MapIndexStore:
     """The map-level index of the most recent map (one at a time: memory stays at one map).
 
     ``get(dataset, map_rel, retriever)`` loads it from the cache folder, or builds it and
-    saves it there (unless the dataset has a map per sample: built in memory, never read again).
+    saves it there (unless the dataset has a map per sample and the index is small: built in
+    memory, rebuilt by a later run).
     A cached file that is stale or corrupt is rebuilt and replaced.
     ``last`` records what happened on the most recent call: ``"memory"``, ``"loaded"``,
     ``"built"`` (saved) or ``"built-unsaved"``; ``build_s`` the seconds spent.
@@ -263,20 +273,23 @@ class MapIndexStore:
                 self.last = "loaded"
             except InputError:
                 index = None  # stale or corrupt: rebuilt and replaced below
+        built = None
         if index is None and self._uses(dataset, map_rel) <= 1 and len(self._counts[1]) > 1:
-            # a crop per sample (the nuScenes builder's default): each map is indexed once and its file
-            # would be read by no one: saved, the cache grew by one index per sample (17 MB per 500 m
-            # crop: ~100 GB for nuScenes val's 6,019 samples), the disk without bound. A dataset of one
-            # map keeps its file, also for one sample (a city map's index takes minutes to build)
-            index = build_index(retriever, dataset.load_map(map_rel, sample=sample))
-            self.last = "built-unsaved"
+            # a crop per sample (the nuScenes builder's default): each map is indexed once per run and
+            # saved, the cache grew by one index per sample (17 MB per 500 m crop: ~100 GB for nuScenes
+            # val's 6,019 samples), the disk without bound; a small index is rebuilt instead (~0.2 s).
+            # A large map keeps its file also for one sample (a city's index takes minutes to build),
+            # as does a dataset of one map
+            built = build_index(retriever, dataset.load_map(map_rel, sample=sample))
+            if _nbytes(built) <= UNSAVED_MAX_BYTES:
+                index, self.last = built, "built-unsaved"
         if index is None:
             with _build_lock(path):
                 try:  # another process may have built it while this one waited
                     index, _ = load_index(path, _index_class(retriever), key=key)
                     self.last = "loaded"
                 except InputError:
-                    index = build_index(retriever, dataset.load_map(map_rel, sample=sample))
+                    index = built if built is not None else build_index(retriever, dataset.load_map(map_rel, sample=sample))
                     try:
                         save_index(path, index, key)
                         index, _ = load_index(path, _index_class(retriever), key=key)  # mmap: pages shared

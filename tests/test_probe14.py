@@ -269,7 +269,7 @@ def test_preset_calibration_and_level_files_that_are_not_utf8_are_one_line(tmp_p
 
 
 # --- the index cache does not grow by one file per sample ------------------------------------------
-def test_a_map_of_one_sample_is_indexed_in_memory_not_saved_to_the_cache(tmp_path):
+def test_a_map_of_one_sample_is_indexed_in_memory_not_saved_to_the_cache(tmp_path, monkeypatch):
     import shutil
 
     import cv2
@@ -297,6 +297,13 @@ def test_a_map_of_one_sample_is_indexed_in_memory_not_saved_to_the_cache(tmp_pat
     one = _hand_made(tmp_path / "one", sample_lines=[lines[1] | {"map": "maps/town.png"}])
     E.evaluate(one, tmp_path / "run1", plots=False)
     assert len(list((one / ".cache" / "index").glob("town-*.npz"))) == 1
+    # and a large map keeps it beside other maps too (a city of one sample: its index takes minutes)
+    from bevclassic import mapindex as MI
+
+    monkeypatch.setattr(MI, "UNSAVED_MAX_BYTES", 0)  # every index counts as large
+    shutil.rmtree(root / ".cache")
+    E.evaluate(root, tmp_path / "run2", plots=False)
+    assert sorted(p.name.split("-")[0] for p in (root / ".cache" / "index").glob("*.npz")) == ["solo", "town"]
 
 
 # --- Argoverse 2 map points: numbers only ---------------------------------------------------------
