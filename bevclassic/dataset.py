@@ -824,10 +824,10 @@ class DatasetWriter:
         if overwrite or not root.is_dir():
             return
         if (root / "samples.jsonl").exists():
-            raise FileExistsError(f"{root} already holds a dataset; pass overwrite=True to replace it")
+            raise FileExistsError(f"{root} already holds a dataset; replace it with --overwrite (overwrite=True)")
         if (root / PARTIAL_SAMPLES).exists():
             raise FileExistsError(f"{root} holds a dataset whose writing did not finish ({PARTIAL_SAMPLES}); "
-                                  "pass overwrite=True to replace it")
+                                  "replace it with --overwrite (overwrite=True)")
         entries = sorted(p.name for p in root.iterdir())
         if entries:
             raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "

@@ -115,7 +115,7 @@ def run(args) -> int:
     try:  # before the town is built
         DatasetWriter.check_target(out, overwrite=args.overwrite)
     except FileExistsError as e:
-        print(f"bevclassic synth: error: {str(e).replace('pass overwrite=True', 'pass --overwrite')}", file=sys.stderr)
+        print(f"bevclassic synth: error: {e}", file=sys.stderr)
         return 2
     if args.window > args.town_size:
         print(f"bevclassic synth: error: --window {args.window:g} m is larger than --town-size "
