@@ -288,7 +288,7 @@ def _check_config(out: Path, record: dict) -> list[str]:
     notes: list[str] = []
     if path.is_file():
         try:
-            old = json.loads(path.read_text(encoding="utf-8"))
+            old = json.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark: an editor's, not a tear
             why = "" if isinstance(old, dict) else f"a JSON {type(old).__name__}, not an object"
         except (ValueError, RecursionError) as e:  # torn, hand-edited, not text (UnicodeDecodeError)
             old, why = None, f"not JSON: {type(e).__name__}"

@@ -155,7 +155,7 @@ def test_index_out_folder_or_file_mismatch_is_refused_before_building(tmp_path, 
     # a ratio too large for any int (before this check's float form: an OverflowError traceback)
     ("aligner.options.heading_steps_deg=[3,1e-320,0.5]", r"heading_steps_deg\[1\] = .* sweeps inf headings"),
     # before: past a minute for one sample
-    ("aligner.options.blur_m=[1e6,0,0]", r"blur_m must be at most 50 m"),
+    ("aligner.options.blur_m=[1e6,0,0]", r"aligner\[correlation\]\.blur_m\[0\]: 1000000\.0 is out of range \(allowed: in \[0, 50\]\)"),
     # before: ~0.47 MB per rotation (2880: 1.5 GB, 46 s on one 800 m town sample; 1e5 would need ~47 GB)
     ("retriever.options.rotations=100000", r"retriever\[correlation\]\.rotations: 100000 is out of range \(allowed: in \[4, 720\]\)"),
 ])

@@ -509,8 +509,9 @@ class CorrelationAligner:
         #: mostly the same ground and a canvas for both costs little more than one for either
         #: (0 = each hypothesis on its own canvas)
         shared_window_m: float = 16.0
-        #: Gaussian blur (sigma, metres) of query and map at each level; empty = none
-        blur_m: tuple[float, ...] = ()
+        #: Gaussian blur (sigma, metres) of query and map at each level; empty = none. At most the
+        #: query's radius (MAX_BLUR_M): a wider blur erases it, and its kernel's cost grows without limit
+        blur_m: tuple[float, ...] = option((), ge=0.0, le=MAX_BLUR_M)
         #: distinct level-0 peaks refined at the finer levels
         hypotheses: int = 3
         #: minimum distance between two of those hypotheses (position and heading)
@@ -569,9 +570,6 @@ class CorrelationAligner:
                                      f"{f'{n:.0f}' if n < 1e15 else f'{n:.3g}'} headings at level {li}, "
                                      f"more than {MAX_HEADINGS_PER_LEVEL} (level 0 sweeps 360 / step, level i "
                                      f"+-half of level i-1's step)")
-            if any(b > MAX_BLUR_M for b in self.blur_m):
-                raise ValueError(f"blur_m must be at most {MAX_BLUR_M:g} m (the query's radius: a wider blur erases "
-                                 f"it), got {list(self.blur_m)}")
             if self.shared_window_m < 0:
                 raise ValueError(f"shared_window_m must be >= 0, got {self.shared_window_m}")
             if not 0.0 <= self.seed_margin <= 1.0:
