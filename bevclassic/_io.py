@@ -109,7 +109,7 @@ def _probe_writable(folder: Path, *, option: str, target: Path) -> None:
     os.unlink(tmp)
 
 
-def _nearest_existing(path: Path) -> Path:
+def nearest_existing(path: Path) -> Path:
     p = path.absolute()
     while not p.exists() and p != p.parent:
         p = p.parent
@@ -123,7 +123,7 @@ def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{option} must be a folder, but this is a file", file=path)
-    base = _nearest_existing(path)
+    base = nearest_existing(path)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
     _probe_writable(base, option=option, target=path)
@@ -166,8 +166,6 @@ def listed_files(folder: str | Path, marker: str) -> set[str]:
     """The file names that ``folder/marker`` (the JSON record a command wrote there last) lists
     under ``"files"`` (a list or the values of a mapping): the files its earlier run wrote. Plain
     names only; nothing when the record is missing or unreadable."""
-    import json
-
     try:
         files = json.loads((Path(folder) / marker).read_text(encoding="utf-8")).get("files")
     except (OSError, ValueError, AttributeError, RecursionError):
@@ -192,7 +190,7 @@ def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
         raise InputError(f"{option} must be a file path, but this is a folder", file=path)
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"{option} cannot be written: permission denied", file=path)
-    base = _nearest_existing(path.parent)
+    base = nearest_existing(path.parent)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
     _probe_writable(base, option=option, target=path)

@@ -296,4 +296,3 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n", encoding="utf-8")
     remove_stale(out, earlier, files.values())  # an earlier bundle's pictures (another sample, aligner)
     return bundle
-

@@ -504,11 +504,11 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 def _unusable_index_cache(ds: Dataset) -> str:
     """Why the map index cache folder cannot be written ("" when it can): BEVCLASSIC_INDEX_CACHE
     naming a file, a read-only dataset folder."""
-    from ._io import _nearest_existing
+    from ._io import nearest_existing
     from .mapindex import cache_dir
 
     folder = cache_dir(ds.root)
-    base = _nearest_existing(folder)
+    base = nearest_existing(folder)
     if folder.exists() and not folder.is_dir():
         why = "it is a file"
     elif not base.is_dir():

@@ -28,6 +28,9 @@ from .rig import Camera
 __all__ = ["IPMConfig", "CameraView", "IPMResult", "ground_homography", "fine_frame", "warp_camera",
            "shadow_mask", "ipm_mosaic", "block_reduce", "ego_box_mask"]
 
+#: most steps of the shadow cast along a camera ray (35 m in 1 cm steps)
+MAX_SHADOW_STEPS = 3500
+
 
 @dataclass(frozen=True)
 class IPMConfig:
@@ -86,9 +89,6 @@ class IPMConfig:
             raise ValueError(f"max_range_m / shadow_step_m = {self.max_range_m / self.shadow_step_m:.0f} steps along "
                              f"each camera ray, more than {MAX_SHADOW_STEPS}; use a longer shadow_step_m")
 
-
-#: most steps of the shadow cast along a camera ray (35 m in 1 cm steps)
-MAX_SHADOW_STEPS = 3500
 
 
 @dataclass(frozen=True, eq=False)

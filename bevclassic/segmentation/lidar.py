@@ -11,7 +11,6 @@ BEV is built (the paper's multi-frame input). The front end is
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field
 from pathlib import Path
 
