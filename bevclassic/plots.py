@@ -257,21 +257,21 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
     return _save(fig, path)
 
 
-#: every file :func:`write_plots` may write (a run folder's plots that this call did not write are
-#: an earlier call's, of other predictions: the eval removes them)
-PLOT_FILES = ("error_cdf.png", "error_hist.png", "robustness.png", "score_heatmaps.png", "reliability.png",
-              "coverage_precision.png", "hypotheses.png")
+#: every plot :func:`write_plots` may write: (file name, drawing function, whether it reads the
+#: predictions too)
+_PLOTS = (("error_cdf.png", error_cdf, False), ("error_hist.png", error_histogram, False),
+          ("robustness.png", robustness, False), ("score_heatmaps.png", score_heatmaps, True),
+          ("reliability.png", reliability_diagram, False), ("coverage_precision.png", coverage_precision, False),
+          ("hypotheses.png", hypotheses_picture, True))
+#: their file names (a run folder's plots that this call did not write are an earlier call's, of
+#: other predictions: the eval removes them)
+PLOT_FILES = tuple(name for name, _, _ in _PLOTS)
 
 
 def write_plots(out: str | Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction]) -> list[Path]:
-    """Write every plot into ``out``; returns the written paths."""
+    """Write every plot of :data:`PLOT_FILES` into ``out`` (those with nothing to draw left out);
+    returns the written paths."""
     out = Path(out)
-    paths = [error_cdf(out / "error_cdf.png", scores), error_histogram(out / "error_hist.png", scores),
-             robustness(out / "robustness.png", scores)]
-    for p in (score_heatmaps(out / "score_heatmaps.png", scores, preds),
-              reliability_diagram(out / "reliability.png", scores),
-              coverage_precision(out / "coverage_precision.png", scores),
-              hypotheses_picture(out / "hypotheses.png", scores, preds)):
-        if p is not None:
-            paths.append(p)
-    return paths
+    drawn = (draw(out / name, scores, preds) if with_preds else draw(out / name, scores)
+             for name, draw, with_preds in _PLOTS)
+    return [p for p in drawn if p is not None]
