@@ -646,3 +646,13 @@ def test_an_index_cache_that_cannot_be_written_is_said_not_silent(tmp_path, monk
     assert main(["eval", str(root), "--out", str(tmp_path / "run"), "-q", "--no-plots"]) == 0
     assert (f"the map index cache {afile} cannot be written (it is a file): each process builds the map index in "
             "memory, on every run") in capsys.readouterr().err
+
+
+def test_dataset_builders_check_the_target_folder_before_reading_the_source(tmp_path, capsys):
+    """A target that holds a dataset is refused before the source map is read (a city map takes a
+    while): the message is the target's, even when the source would fail too."""
+    ds = _planted(tmp_path, n=1)
+    missing = tmp_path / "no-such-map.geojson"
+    assert main(["dataset", "from-map", str(missing), "--samples", "1", "--out", str(ds)]) == 1
+    err = capsys.readouterr().err
+    assert f"{ds} already holds a dataset; replace it with --overwrite" in err and "no-such-map" not in err

@@ -74,6 +74,13 @@ def run(args) -> int:
         print(f"bevclassic dataset {args.dataset_command}: error: --res {args.res:g}: the 100 m BEV query is not a "
               f"whole number of {args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", file=sys.stderr)
         return 2
+    from ..dataset import DatasetWriter
+
+    try:  # the target folder before any source is read (a city map takes a while)
+        DatasetWriter.check_target(args.out, overwrite=args.overwrite)
+    except FileExistsError as e:
+        print(f"bevclassic dataset {args.dataset_command}: error: {e}", file=sys.stderr)
+        return 1
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
         if args.dataset_command == "nuscenes":
