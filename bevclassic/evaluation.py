@@ -410,7 +410,13 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         notes.append(text)
         note(text)
 
-    unusable = _unusable_index_cache(ds) if map_indexed else ""
+    # said when a map index would be saved at all: a dataset of one map, or a map some samples share
+    # (a crop per sample is indexed in memory anyway, mapindex.MapIndexStore)
+    uses: dict[str, int] = {}
+    for s in ds.samples:
+        uses[s.map] = uses.get(s.map, 0) + 1
+    saved = len(uses) == 1 or max(uses.values(), default=0) > 1
+    unusable = _unusable_index_cache(ds) if map_indexed and saved else ""
     if unusable:  # the index is then built in memory by each process, on every run: said, not silent
         tell(unusable)
 

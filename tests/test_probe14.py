@@ -646,6 +646,19 @@ def test_an_index_cache_that_cannot_be_written_is_said_not_silent(tmp_path, monk
     assert main(["eval", str(root), "--out", str(tmp_path / "run"), "-q", "--no-plots"]) == 0
     assert (f"the map index cache {afile} cannot be written (it is a file): each process builds the map index in "
             "memory, on every run") in capsys.readouterr().err
+    # a crop per sample is indexed in memory anyway: no advice that would change nothing
+    import shutil
+
+    import cv2
+
+    shutil.copy(root / "maps" / "town.json", root / "maps" / "solo.json")
+    solo = cv2.imread(str(root / "maps" / "town.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(root / "maps" / "solo.png"), solo)
+    lines = [json.loads(t) for t in (root / "samples.jsonl").read_text().splitlines()]
+    lines[1]["map"] = "maps/solo.png"  # each sample its own map
+    (root / "samples.jsonl").write_text("".join(json.dumps(d) + "\n" for d in lines))
+    assert main(["eval", str(root), "--out", str(tmp_path / "run2"), "-q", "--no-plots"]) == 0
+    assert "cannot be written" not in capsys.readouterr().err
 
 
 def test_dataset_builders_check_the_target_folder_before_reading_the_source(tmp_path, capsys):
