@@ -413,6 +413,14 @@ def _refine(window, classes, weights, level: _Level, region: SearchRegion, yaw_d
                           cfg, variance)[0]
 
 
+def _half_sweep(prev_step: float, step: float) -> float:
+    """Headings a finer level searches either side of its start: the previous level's interpolated
+    heading is good to about half its step. A float (inf when the ratio overflows), so that the
+    config's bound can compare it before anything is allocated."""
+    half = 0.5 * prev_step / step
+    return float(max(1, math.ceil(half - 1e-9))) if half < 1e15 else math.inf
+
+
 def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion, yaw_deg: float, xys,
                    step: float, prev_step: float, radius: float, cfg, variance: str) -> list:
     """:func:`_refine` of hypotheses that start at one heading, on one canvas covering all their
@@ -422,8 +430,7 @@ def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion
     the same peak get the same score, so the merge before the next level keeps the first of them
     (states are in level-0 rank order: the one with the higher level-0 score, which the
     confidence then reads)."""
-    # the previous level's interpolated heading is good to about half its step
-    n = max(1, int(math.ceil(0.5 * prev_step / step - 1e-9)))
+    n = int(_half_sweep(prev_step, step))
     pts = np.asarray(xys, float).reshape(-1, 2)
     center_b = (pts[:, 0].min() - radius, pts[:, 1].min() - radius,
                 pts[:, 0].max() + radius, pts[:, 1].max() + radius)
@@ -562,10 +569,9 @@ class CorrelationAligner:
             # sweeps every heading)
             check_options(self, "aligner[correlation]")  # the option() ranges also for Config(...) built directly
             steps = [float(s) for s in self.heading_steps_deg]
-            # (float ratios first: a step of 1e-320 makes them inf, which no int holds)
-            sweeps = [360.0 / steps[0]] + [2 * (0.5 * p / s) + 1 for p, s in zip(steps, steps[1:])]
+            sweeps = [360.0 / steps[0]] + [2 * _half_sweep(p, s) + 1 for p, s in zip(steps, steps[1:])]
             for li, n in enumerate(sweeps):
-                if n > MAX_HEADINGS_PER_LEVEL + 2:  # + 2: the level's ceil of its half sweep
+                if n > MAX_HEADINGS_PER_LEVEL:
                     raise ValueError(f"heading_steps_deg[{li}] = {steps[li]:g} sweeps "
                                      f"{f'{n:.0f}' if n < 1e15 else f'{n:.3g}'} headings at level {li}, "
                                      f"more than {MAX_HEADINGS_PER_LEVEL} (level 0 sweeps 360 / step, level i "

@@ -238,6 +238,14 @@ class PyramidMapIndex:
         return sum(a.nbytes for a in self.arrays().values())
 
 
+def _half_sweep(span_deg: float, step_deg: float) -> float:
+    """Headings a local search tests either side of a pair's own (``round(span / step)``). A float
+    (inf when the ratio overflows), so that the config's bound can compare it before anything is
+    allocated."""
+    half = span_deg / step_deg
+    return float(round(half)) if half < 1e15 else math.inf
+
+
 #: most coarse headings (memory grows with each; see PyramidRetriever.Config.__post_init__)
 MAX_COARSE_ROTATIONS = 720
 #: most headings one local search sweeps per pair (``2 span / step + 1``; the presets sweep 5): each
@@ -430,10 +438,8 @@ class PyramidRetriever:
                 if getattr(self, name) < 0:
                     raise ValueError(f"{name} must be >= 0")
             for span, step in (("fine_span_deg", "fine_step_deg"), ("final_span_deg", "final_step_deg")):
-                # the float ratio first: a step of 1e-320 makes it inf, which no int holds
-                half = getattr(self, span) / getattr(self, step)
-                if half > MAX_LOCAL_HEADINGS // 2 + 0.5:
-                    n = 2 * half + 1
+                n = 2 * _half_sweep(getattr(self, span), getattr(self, step)) + 1
+                if n > MAX_LOCAL_HEADINGS:
                     raise ValueError(f"{span} / {step} sweep {f'{n:.0f}' if n < 1e15 else f'{n:.3g}'} headings per "
                                      f"pair, more than {MAX_LOCAL_HEADINGS}; use a coarser {step}")
             for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
@@ -976,7 +982,7 @@ class PyramidRetriever:
         cheaper for the place search's rescore: a few hundred pairs at a few dozen headings).
         """
         t = int(math.ceil(search_m / resolution))
-        nrot = int(round(span_deg / step_deg))
+        nrot = int(_half_sweep(span_deg, step_deg))
         offs = np.radians(np.arange(-nrot, nrot + 1) * step_deg)
         if not centres:
             return []
