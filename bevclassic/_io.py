@@ -156,7 +156,7 @@ def check_own_file(path: str | Path, looks_ours, what: str, *, option: str = "--
     path = Path(path)
     try:
         ours = not path.is_file() or path.stat().st_size == 0 or looks_ours(path)
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # unreadable, not text, nested past the parser's depth
         ours = False
     if not ours:
         raise InputError(f"exists and is not {what}: not overwritten; pick another {option}", file=path)

@@ -58,6 +58,7 @@ def _check_render_outputs(args) -> None:
         if p.exists() and src.exists() and os.path.samefile(p, src):
             raise InputError(f"writing {p.name} would overwrite the map being read; pick another --out name "
                              f"(e.g. {out.with_name(out.stem + '_raster.png')})", file=out)
+
     def is_sidecar(path: Path) -> bool:
         d = json.loads(path.read_text(encoding="utf-8-sig")) if path.stat().st_size < 2 ** 20 else None
         return isinstance(d, dict) and "resolution_m" in d and "bounds" in d
