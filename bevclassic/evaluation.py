@@ -410,12 +410,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         notes.append(text)
         note(text)
 
-    # said when a map index would be saved at all: a dataset of one map, or a map some samples share
-    # (a crop per sample is indexed in memory anyway, mapindex.MapIndexStore)
-    uses: dict[str, int] = {}
-    for s in ds.samples:
-        uses[s.map] = uses.get(s.map, 0) + 1
-    saved = len(uses) == 1 or max(uses.values(), default=0) > 1
+    # said when a map index would be saved at all: not where every map is a crop of one sample (indexed
+    # in memory anyway, mapindex.MapIndexStore)
+    from .mapindex import one_sample_map, samples_per_map
+
+    uses = samples_per_map(ds.samples)
+    saved = not all(one_sample_map(uses, m) for m in uses)
     unusable = _unusable_index_cache(ds) if map_indexed and saved else ""
     if unusable:  # the index is then built in memory by each process, on every run: said, not silent
         tell(unusable)
@@ -668,11 +668,11 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
         from .plots import write_plots
 
         pictures = write_plots(out, per_sample, preds)
+    from ._io import remove_stale
     from .plots import PLOT_FILES
 
-    for name in PLOT_FILES:  # an earlier call's plot (other samples; --no-plots now) would pass for this run's
-        if out / name not in pictures:
-            (out / name).unlink(missing_ok=True)
+    # an earlier call's plot (other samples; --no-plots now) would pass for this run's
+    remove_stale(out, set(PLOT_FILES), [p.name for p in pictures])
     files.append(write_report(out / REPORT_FILE, metrics, config=config, label=label,
                               dataset=str(ds.root), pictures=[p.name for p in pictures]))
     return files + pictures

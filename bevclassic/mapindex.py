@@ -22,7 +22,7 @@ import os
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -223,8 +223,19 @@ def cache_file(folder: str | Path, map_rel: str, key: str) -> Path:
 UNSAVED_MAX_BYTES = 256 * 2 ** 20
 
 
-def _nbytes(index) -> int:
-    return sum(int(np.asarray(a).nbytes) for a in index.arrays().values())
+def samples_per_map(samples) -> dict[str, int]:
+    """How many of ``samples`` use each map (relative path)."""
+    counts: dict[str, int] = {}
+    for s in samples:
+        counts[s.map] = counts.get(s.map, 0) + 1
+    return counts
+
+
+def one_sample_map(counts: Mapping[str, int], map_rel: str) -> bool:
+    """Whether ``map_rel`` is a crop of one sample in a dataset of several maps (``counts``:
+    :func:`samples_per_map`), whose small index :class:`MapIndexStore` keeps in memory, not saved;
+    an unknown map (no sample list) is not."""
+    return counts.get(map_rel, 2) <= 1 and len(counts) > 1
 
 
 class MapIndexStore:
@@ -246,14 +257,11 @@ class MapIndexStore:
         self.build_s = 0.0
         self._counts: tuple[Any, dict[str, int]] | None = None  # (dataset, samples per map)
 
-    def _uses(self, dataset, map_rel: str) -> int:
-        """How many of ``dataset``'s samples use ``map_rel`` (counted once per dataset)."""
+    def _uses(self, dataset) -> dict[str, int]:
+        """:func:`samples_per_map` of ``dataset`` (counted once per dataset)."""
         if self._counts is None or self._counts[0] is not dataset:
-            counts: dict[str, int] = {}
-            for s in getattr(dataset, "samples", ()):
-                counts[s.map] = counts.get(s.map, 0) + 1
-            self._counts = (dataset, counts)
-        return self._counts[1].get(map_rel, 2)  # unknown (no sample list): cached as before
+            self._counts = (dataset, samples_per_map(getattr(dataset, "samples", ())))
+        return self._counts[1]
 
     def get(self, dataset, map_rel: str, retriever, *, sample=None):
         import time
@@ -274,14 +282,14 @@ class MapIndexStore:
             except InputError:
                 index = None  # stale or corrupt: rebuilt and replaced below
         built = None
-        if index is None and self._uses(dataset, map_rel) <= 1 and len(self._counts[1]) > 1:
+        if index is None and one_sample_map(self._uses(dataset), map_rel):
             # a crop per sample (the nuScenes builder's default): each map is indexed once per run and
             # saved, the cache grew by one index per sample (17 MB per 500 m crop: ~100 GB for nuScenes
             # val's 6,019 samples), the disk without bound; a small index is rebuilt instead (~0.2 s).
             # A large map keeps its file also for one sample (a city's index takes minutes to build),
             # as does a dataset of one map
             built = build_index(retriever, dataset.load_map(map_rel, sample=sample))
-            if _nbytes(built) <= UNSAVED_MAX_BYTES:
+            if built.nbytes <= UNSAVED_MAX_BYTES:
                 index, self.last = built, "built-unsaved"
         if index is None:
             with _build_lock(path):
