@@ -14,10 +14,9 @@ of ``fast``) with the place search's steps recorded, and prints per query:
 - ``resc``: its rank after the rescore (``max_pairs`` best are refined),
 - the final error and, from ``--ref`` (a ``city_variants.py --json`` file), the window's.
 
-Every step is the first pass's: an unsure query's second pass (``place_second_pairs``) filters and
+and a table of where the queries the window finds and the place search misses were lost. Every
+step is the first pass's: an unsure query's second pass (``place_second_pairs``) filters and
 rescores a deeper shortlist too, and ``2nd`` marks the queries that took it.
-
-and a table of where the queries the window finds and the place search misses were lost.
 ``--json`` also keeps, per query, every shortlisted place's best 4 m score, descriptor distance
 and hit (``place_*``) and every rescored pair's 2 m score, hit and its place's distance
 (``pair_*``): the offline re-rankings of city_scale_notes.md "Session 10, rank6" read those.

@@ -90,7 +90,6 @@ class IPMConfig:
                              f"each camera ray, more than {MAX_SHADOW_STEPS}; use a longer shadow_step_m")
 
 
-
 @dataclass(frozen=True, eq=False)
 class CameraView:
     """One camera warped onto the (fine) ego canvas.

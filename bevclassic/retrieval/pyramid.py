@@ -261,6 +261,9 @@ class PyramidRetriever:
     @dataclass
     class Config:
         coarse_resolution: float = 4.0
+        #: coarse headings over 360 deg; at most MAX_COARSE_ROTATIONS: the coarse volume holds a
+        #: map-sized surface per heading (~0.34 MB each on a 500 m window, far more on a city), and 720
+        #: (0.5 deg) is finer than a 4 m lattice can tell apart
         coarse_rotations: int = option(36, ge=4, le=MAX_COARSE_ROTATIONS)
         fine_resolution: float = 2.0
         #: fine headings: +-fine_span_deg around each coarse heading in fine_step_deg steps
@@ -423,9 +426,6 @@ class PyramidRetriever:
                     raise ValueError(f"{name} must not exceed the fine level's search")
             if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
                 raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
-            # (coarse_rotations' range, MAX_COARSE_ROTATIONS: the coarse volume holds a map-sized surface
-            # per heading, ~0.34 MB each on a 500 m window and far more on a city; 720 = 0.5 deg, finer
-            # than a 4 m lattice can tell apart)
             if self.place_headings > self.coarse_rotations:
                 raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
                                  f"got {self.place_headings}")
