@@ -41,7 +41,6 @@ def _seed(text: str) -> int:
 def _level(text: str):
     """A built-in level name, or a JSON file overriding fields of one ("base")."""
     import dataclasses
-    import json
     from pathlib import Path
 
     from ..synth.corrupt import LEVELS, CorruptionLevel
@@ -51,14 +50,13 @@ def _level(text: str):
     path = Path(text)
     if not path.is_file():
         raise argparse.ArgumentTypeError(f"{text!r} is neither a level ({', '.join(LEVELS)}) nor a JSON file")
-    try:
-        d = json.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark is not an error
-    except json.JSONDecodeError as e:
-        raise argparse.ArgumentTypeError(f"{path}: malformed JSON ({e.msg} at line {e.lineno})") from None
-    except UnicodeDecodeError as e:  # a ValueError: argparse would say only "invalid _level value"
-        raise argparse.ArgumentTypeError(f"{path}: not a UTF-8 text file ({e.reason})") from None
-    except RecursionError:
-        raise argparse.ArgumentTypeError(f"{path}: JSON nested too deeply") from None
+    from ..config import load_config_json
+    from ..errors import ConfigError
+
+    try:  # argparse says only "invalid _level value" of a ValueError: the reason, as for a preset file
+        d = load_config_json(path)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
     if not isinstance(d, dict):
         raise argparse.ArgumentTypeError(f"{path}: expected a JSON object of CorruptionLevel fields")
     base = d.pop("base", "noisy")
