@@ -11,7 +11,11 @@ with ``mmap`` (each array of the zip is stored uncompressed at a known offset), 
 several worker processes that load the same file share its pages.
 
 Cache folder: ``$BEVCLASSIC_INDEX_CACHE`` if set, else ``<dataset>/.cache/index``; when
-it cannot be written, the index is built in memory for this process only.
+it cannot be written, the index is built in memory for this process only. The folder is
+bounded: after each save, :func:`prune_cache` removes its least recently used index files
+(modification time; a load touches the file) beyond ``$BEVCLASSIC_INDEX_CACHE_MAX_GB``
+(:func:`cache_max_bytes`). Only the cache's own files go (``<map>-<20 hex>.npz`` holding an
+index); an index saved under a name of the user's choosing is never pruned.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import tempfile
 import zipfile
 from pathlib import Path
@@ -30,7 +35,8 @@ from .errors import InputError
 from .raster import MapRaster
 
 __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "load_index", "build_index",
-           "cache_dir", "MapIndexStore"]
+           "cache_dir", "MapIndexStore", "prune_cache", "cache_entries", "cache_max_bytes", "CACHE_MAX_ENV",
+           "DEFAULT_CACHE_MAX_GB", "touch"]
 
 #: bump whenever the arrays an index holds, or how they are computed, change
 INDEX_VERSION = 4
@@ -218,6 +224,180 @@ def cache_file(folder: str | Path, map_rel: str, key: str) -> Path:
     return Path(folder) / f"{Path(map_rel).stem}-{key[:20]}.npz"
 
 
+# --- a bounded cache folder -------------------------------------------------------------------
+#: environment variable holding the cache folder's size cap in GB (10^9 bytes)
+CACHE_MAX_ENV = "BEVCLASSIC_INDEX_CACHE_MAX_GB"
+#: default cap: some 15 indexes of 25 km^2 cities (1.3 GB each) or a thousand 500 m crops (17 MB);
+#: without a cap every change of configuration or INDEX_VERSION left its files behind for good
+DEFAULT_CACHE_MAX_GB = 20.0
+#: the names cache_file gives, its temp files (save_index's mkstemp) and its locks (_build_lock)
+_CACHE_NAME = re.compile(r".+-[0-9a-f]{20}\.npz")
+_TEMP_NAME = re.compile(r"(.+-[0-9a-f]{20}\.npz)\.[^.]+\.tmp")
+_LOCK_NAME = re.compile(r"(.+-[0-9a-f]{20}\.npz)\.lock")
+#: a temp file untouched this long, whose index nobody holds the lock of, is a crashed save's (a
+#: save writes its temp file without pause, and `bevclassic index --out FILE` saves without a lock)
+_STALE_TEMP_S = 3600.0
+
+
+def cache_max_bytes() -> float:
+    """The cache cap in bytes: ``$BEVCLASSIC_INDEX_CACHE_MAX_GB`` (GB, 10^9 bytes), else
+    :data:`DEFAULT_CACHE_MAX_GB`. ``inf`` is no cap (nothing is pruned); ``0`` keeps only the
+    files in use (the one just saved, those being built). Anything but a number >= 0 raises
+    :class:`InputError` naming the variable."""
+    value = os.environ.get(CACHE_MAX_ENV)
+    if value is None or value.strip() == "":
+        return DEFAULT_CACHE_MAX_GB * 1e9
+    try:
+        gb = float(value)
+    except (TypeError, ValueError):
+        gb = float("nan")
+    if not gb >= 0:  # NaN too
+        raise InputError(f"the map index cache cap must be a number of GB >= 0 (0: keep only the index in use) "
+                         f"or 'inf' (no cap), got {value!r}", key=CACHE_MAX_ENV)
+    return gb * 1e9
+
+
+def _cached_index(path: Path) -> bool:
+    """Whether ``path`` is an index file of the cache: a name :func:`cache_file` gives, the head
+    :func:`save_index` writes, and (when its metadata can be read) this module's format marker.
+    A torn file with that name and head is ours too (the cache replaces such files anyway)."""
+    if not _CACHE_NAME.fullmatch(path.name) or not path.is_file() or not is_index_file(path):
+        return False
+    try:
+        with zipfile.ZipFile(path) as z:
+            meta = json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+    except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError):
+        return True
+    return isinstance(meta, dict) and meta.get("format") == _FORMAT
+
+
+def cache_entries(folder: str | Path) -> list[tuple[Path, int, float]]:
+    """The index files of a cache folder (:func:`_cached_index`) as (path, bytes, mtime), least
+    recently used first; a user's file in the folder is not listed."""
+    out = []
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return []
+    for name in names:
+        p = Path(folder) / name
+        try:
+            if _cached_index(p):
+                st = p.stat()
+                out.append((p, st.st_size, st.st_mtime))
+        except OSError:  # removed meanwhile
+            continue
+    return sorted(out, key=lambda e: (e[2], e[0].name))
+
+
+class _try_lock:
+    """The build lock of an index taken without waiting (``held``: False when another process
+    holds it, i.e. builds or saves that index now; True also where ``fcntl`` is missing)."""
+
+    def __init__(self, index_path: Path):
+        self.path = Path(str(index_path) + ".lock")
+        self.fh = None
+        self.held = False
+
+    def __enter__(self):
+        try:
+            import fcntl
+        except ImportError:
+            self.held = True
+            return self
+        try:
+            self.fh = open(self.path, "a")
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self.held = True
+        except OSError:  # BlockingIOError: in use; else the folder cannot be written
+            self.held = False
+        return self
+
+    def remove(self) -> None:
+        """Remove the lock file while holding it (a process that waits on the removed file
+        checks, once it has it, that it is still the file at that path: _build_lock)."""
+        self.path.unlink(missing_ok=True)
+
+    def __exit__(self, *exc):
+        if self.fh is not None:
+            self.fh.close()
+
+
+def prune_cache(folder: str | Path, *, keep=(), max_bytes: float | None = None) -> list[Path]:
+    """Remove the least recently used index files of ``folder`` until the rest hold at most
+    ``max_bytes`` (default :func:`cache_max_bytes`); return the removed ones.
+
+    Never removed: the files of ``keep`` (the one just saved), one whose build lock another
+    process holds (it is being built or saved), anything that is not the cache's own
+    (:func:`_cached_index`): a user's file in the folder neither goes nor counts. Also removed:
+    the lock files of removed indexes, free lock files whose index is gone, and temp files of a
+    crashed save (free lock, untouched for an hour). Removing a file another process has
+    memory-mapped is safe on POSIX: the name goes, the pages stay valid until it unmaps them (a
+    process that had only begun to load it gets an error and rebuilds, as for a stale file).
+    Only ``folder`` itself is looked at, never an index named explicitly elsewhere.
+    """
+    import time
+
+    folder = Path(folder)
+    cap = cache_max_bytes() if max_bytes is None else float(max_bytes)
+    keep = {Path(k).resolve() for k in keep}
+    removed: list[Path] = []
+    entries = cache_entries(folder)
+    total = sum(size for _, size, _ in entries)
+    for path, size, mtime in entries:  # least recently used first
+        if total <= cap:
+            break
+        if path.resolve() in keep:
+            continue
+        with _try_lock(path) as lock:
+            if not lock.held:
+                continue
+            try:
+                st = path.stat()
+            except FileNotFoundError:
+                total -= size
+                continue
+            if st.st_mtime != mtime:  # loaded (touched) or rebuilt since it was listed: used
+                continue
+            path.unlink(missing_ok=True)
+            lock.remove()
+        removed.append(path)
+        total -= size
+    now = time.time()
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for name in names:
+        p = folder / name
+        lock_of, temp_of = _LOCK_NAME.fullmatch(name), _TEMP_NAME.fullmatch(name)
+        try:
+            if lock_of and not (folder / lock_of.group(1)).exists() and p.stat().st_size == 0:
+                with _try_lock(folder / lock_of.group(1)) as lock:
+                    if lock.held and not (folder / lock_of.group(1)).exists():
+                        lock.remove()
+            elif temp_of and now - p.stat().st_mtime > _STALE_TEMP_S and (
+                    p.stat().st_size == 0 or is_index_file(p)):
+                with _try_lock(folder / temp_of.group(1)) as lock:
+                    if lock.held:
+                        p.unlink(missing_ok=True)
+                        removed.append(p)
+                    if not (folder / temp_of.group(1)).exists():
+                        lock.remove()
+        except OSError:  # removed meanwhile, or unreadable: left alone
+            continue
+    return removed
+
+
+def touch(path: str | Path) -> None:
+    """Mark a cached index as used (its mtime is the LRU order of :func:`prune_cache`); nothing
+    where the cache cannot be written."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+
+
 #: an index of a map that serves one sample of a dataset with several maps is kept in memory only
 #: when it holds at most this much (a 500 m crop's: 17 MB; a 25 km^2 city's: 1.3 GB, which is saved)
 UNSAVED_MAX_BYTES = 256 * 2 ** 20
@@ -244,7 +424,8 @@ class MapIndexStore:
     ``get(dataset, map_rel, retriever)`` loads it from the cache folder, or builds it and
     saves it there (unless the dataset has a map per sample and the index is small: built in
     memory, rebuilt by a later run).
-    A cached file that is stale or corrupt is rebuilt and replaced.
+    A cached file that is stale or corrupt is rebuilt and replaced. A load touches the file
+    (used: pruned last), a save prunes the folder to :func:`cache_max_bytes` (:func:`prune_cache`).
     ``last`` records what happened on the most recent call: ``"memory"``, ``"loaded"``,
     ``"built"`` (saved) or ``"built-unsaved"``; ``build_s`` the seconds spent.
     """
@@ -272,6 +453,7 @@ class MapIndexStore:
             self.last, self.build_s = "memory", 0.0
             return self.index
         self.key = self.index = None  # one map at a time
+        cap = cache_max_bytes()  # a bad $BEVCLASSIC_INDEX_CACHE_MAX_GB is said before a build, not after
         folder = self.folder or cache_dir(dataset.root)
         path = cache_file(folder, map_rel, key)
         index = None
@@ -279,6 +461,7 @@ class MapIndexStore:
             try:
                 index, _ = load_index(path, _index_class(retriever), key=key)
                 self.last = "loaded"
+                touch(path)  # used: the last file prune_cache removes
             except InputError:
                 index = None  # stale or corrupt: rebuilt and replaced below
         built = None
@@ -296,6 +479,7 @@ class MapIndexStore:
                 try:  # another process may have built it while this one waited
                     index, _ = load_index(path, _index_class(retriever), key=key)
                     self.last = "loaded"
+                    touch(path)
                 except InputError:
                     index = built if built is not None else build_index(retriever, dataset.load_map(map_rel, sample=sample))
                     try:
@@ -304,6 +488,8 @@ class MapIndexStore:
                         self.last = "built"
                     except OSError:
                         self.last = "built-unsaved"
+                    else:
+                        prune_cache(folder, keep=(path,), max_bytes=cap)
         self.key, self.index = key, index
         self.build_s = time.perf_counter() - t0
         return index
@@ -322,9 +508,20 @@ class _build_lock:
             import fcntl
 
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.fh = open(self.path, "a")
-            fcntl.flock(self.fh, fcntl.LOCK_EX)
+            while True:
+                self.fh = open(self.path, "a")
+                fcntl.flock(self.fh, fcntl.LOCK_EX)
+                # prune_cache removes a lock file while holding it: a lock taken on a file that is
+                # no longer at this path would let a second builder lock a new one; take that one
+                try:
+                    if os.fstat(self.fh.fileno()).st_ino == os.stat(self.path).st_ino:
+                        break
+                except FileNotFoundError:
+                    pass
+                self.fh.close()
         except (ImportError, OSError):
+            if self.fh is not None:
+                self.fh.close()
             self.fh = None
         return self
 

@@ -5,6 +5,10 @@ eval`` reads (``--out`` another folder; point ``BEVCLASSIC_INDEX_CACHE`` at it).
 one map (``maps/NAME.png`` with its sidecar), ``--out FILE`` names the file. The index
 is keyed by the map file's bytes and the preset's retriever configuration: build it
 with the same ``--preset`` / ``--set`` as the evaluation that will use it.
+
+A cache folder is kept under ``$BEVCLASSIC_INDEX_CACHE_MAX_GB`` (least recently used index
+files go after each save; this run's are kept); ``--prune`` only prunes it and lists
+what is left. A ``--out FILE`` of one map is never pruned.
 """
 from __future__ import annotations
 
@@ -23,6 +27,10 @@ def add_arguments(p):
                    help="override a config value, as in `bevclassic eval` (e.g. --set "
                         "retriever.options.coarse_resolution=8)")
     p.add_argument("--force", action="store_true", help="rebuild even when a valid index exists")
+    p.add_argument("--prune", action="store_true",
+                   help="build nothing: remove the least recently used index files of the cache folder (of the "
+                        "dataset, --out, or MAP_OR_DATASET itself when it is a cache folder) beyond "
+                        "$BEVCLASSIC_INDEX_CACHE_MAX_GB (default 20) and list the rest")
 
 
 def run(args) -> int:
@@ -32,6 +40,8 @@ def run(args) -> int:
     from ..localizer import Localizer
     from ..presets import resolve
 
+    if args.prune:
+        return _prune(args)
     try:
         _, config = resolve(args.preset, parse_overrides(args.overrides))
         retriever = Localizer(config).retriever
@@ -46,6 +56,7 @@ def run(args) -> int:
     if target.is_dir():
         from ..dataset import Dataset
 
+        cap = MI.cache_max_bytes()  # a bad value is said before minutes of building, not after
         ds = Dataset(target)
         folder = Path(args.out) if args.out else MI.cache_dir(ds.root)
         if folder.exists() and not folder.is_dir():  # said before building (minutes on a city map)
@@ -56,6 +67,7 @@ def run(args) -> int:
                 for m in dict.fromkeys(s.map for s in ds)]
         load = lambda m: ds.load_map(m)  # noqa: E731
         classes = ds.classes
+        cached = tuple(out for _, _, out in jobs)  # this run's files: kept by the pruning
     elif target.suffix.lower() == ".png":
         if not args.out:
             print("bevclassic index: error: --out FILE is required for a single map", file=sys.stderr)
@@ -69,6 +81,7 @@ def run(args) -> int:
         classes = CLASSES
         jobs = [(target.name, target, Path(args.out))]
         load = lambda m: _load_map_png(target, classes)  # noqa: E731
+        cached = None  # a file of the user's choosing: no cache folder, nothing pruned
     else:
         print(f"bevclassic index: error: {target} is neither a dataset folder nor a .png map", file=sys.stderr)
         return 2
@@ -77,6 +90,8 @@ def run(args) -> int:
         if not args.force and out.is_file():
             try:
                 MI.load_index(out, retriever.map_index_class, key=key)
+                if cached is not None:
+                    MI.touch(out)  # wanted: the last to be pruned
                 print(f"{name}: up to date  {out}")
                 continue
             except InputError as e:
@@ -86,9 +101,43 @@ def run(args) -> int:
                     return 1
                 print(f"{name}: rebuilding ({e})", file=sys.stderr)
         t0 = time.perf_counter()
-        index = MI.build_index(retriever, load(name))
-        MI.save_index(out, index, key)
+        if cached is None:
+            index = MI.build_index(retriever, load(name))
+            MI.save_index(out, index, key)
+        else:
+            # the lock an eval's MapIndexStore takes: it waits and loads this file, and pruning in
+            # another process leaves a file alone while it is built and saved
+            with MI._build_lock(out):
+                index = MI.build_index(retriever, load(name))
+                MI.save_index(out, index, key)
+            for gone in MI.prune_cache(folder, keep=cached, max_bytes=cap):
+                print(f"pruned {gone.name} (cache above {cap / 1e9:g} GB)", file=sys.stderr)
         print(f"{name}: built in {time.perf_counter() - t0:.1f} s, {index.nbytes / 1e6:.0f} MB  {out}")
+    return 0
+
+
+def _prune(args) -> int:
+    """``--prune``: prune the cache folder to the cap, then list its index files."""
+    from .. import mapindex as MI
+
+    target = Path(args.target)
+    if args.out:
+        folder = Path(args.out)
+    elif (target / "dataset.json").is_file():
+        folder = MI.cache_dir(target)
+    elif target.is_dir():
+        folder = target
+    else:
+        print(f"bevclassic index: error: --prune needs a dataset or a cache folder, got {target}", file=sys.stderr)
+        return 2
+    cap = MI.cache_max_bytes()
+    for gone in MI.prune_cache(folder, max_bytes=cap):
+        print(f"removed {gone.name}")
+    entries = MI.cache_entries(folder)
+    for path, size, mtime in reversed(entries):  # most recently used first
+        print(f"{size / 1e6:10.1f} MB  {time.strftime('%Y-%m-%d %H:%M', time.localtime(mtime))}  {path.name}")
+    total = sum(size for _, size, _ in entries)
+    print(f"{len(entries)} index file(s), {total / 1e9:.2f} GB (cap {cap / 1e9:g} GB)  {folder}")
     return 0
 
 
