@@ -17,9 +17,13 @@ Formats (``sensors.lidar_format``):
 Bad input (missing file, empty cloud, a file whose size is not a whole number of
 records, a ``.bin`` whose values do not fit its format, e.g. nuScenes records read as KITTI,
 a truncated ``.pcd``/``.ply``, a cloud of NaNs) raises :class:`~bevclassic.errors.InputError` naming the file.
+So does a file that holds, or whose header promises, more than :func:`max_points` points
+(``$BEVCLASSIC_MAX_POINTS``, default 50 million), said before any memory is allocated for them.
 """
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +32,8 @@ import numpy as np
 from .._optional import require
 from ..errors import InputError
 
-__all__ = ["PointCloud", "read_point_cloud", "guess_format", "LIDAR_FORMATS", "MIN_POINTS"]
+__all__ = ["PointCloud", "read_point_cloud", "guess_format", "LIDAR_FORMATS", "MIN_POINTS", "MAX_POINTS_ENV",
+           "DEFAULT_MAX_POINTS", "max_points", "set_max_points"]
 
 LIDAR_FORMATS = ("nuscenes_bin", "kitti_bin", "npy", "npz", "pcd", "ply", "feather")
 #: fewer finite points than this cannot support a ground estimate: an error, not a result
@@ -40,6 +45,55 @@ _RECORD_FLOATS = {"nuscenes_bin": 5, "kitti_bin": 4}
 _MAX_COORD_M = 500.0
 _MAX_INTENSITY = 65535.0
 _MAX_RING = 127
+
+# --- the one point-count guard ------------------------------------------------------------------
+#: environment variable holding the most points one file may hold
+MAX_POINTS_ENV = "BEVCLASSIC_MAX_POINTS"
+#: default limit: a sweep of a 128-beam lidar holds ~260,000 points, ten accumulated ones a few
+#: million; reading costs ~60 bytes a point at its peak (float64 copy, mask, float32 result), so
+#: 50 million is ~3 GB, while a header promising 10^9 points (a corrupt or hostile file) is
+#: refused before the reader allocates tens of GB
+DEFAULT_MAX_POINTS = 50_000_000
+#: values a row of a point array may hold (x, y, z and attributes) before an .npy/.npz array is
+#: refused by its size alone (a (10, 10^9) array has few rows but is no cloud either)
+_MAX_VALUES_PER_POINT = 16
+_max_points_override: int | None = None
+
+
+def _valid_max_points(value, where: str) -> int:
+    try:
+        v = float(str(value).strip().replace("_", ""))  # 1e8 and 100_000_000 too
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (math.isfinite(v) and v >= 1 and v == int(v)):
+        raise InputError(f"the point-count limit must be a positive whole number, got {value!r}", key=where)
+    return int(v)
+
+
+def set_max_points(n: int | None) -> None:
+    """Set the point-count limit of this process (None: back to the environment/default)."""
+    global _max_points_override
+    _max_points_override = None if n is None else _valid_max_points(n, "max_points")
+
+
+def max_points() -> int:
+    """The limit in force: :func:`set_max_points`, else ``$BEVCLASSIC_MAX_POINTS``, else
+    :data:`DEFAULT_MAX_POINTS`."""
+    if _max_points_override is not None:
+        return _max_points_override
+    env = os.environ.get(MAX_POINTS_ENV)
+    return DEFAULT_MAX_POINTS if env in (None, "") else _valid_max_points(env, MAX_POINTS_ENV)
+
+
+def _check_points(n: int, path, field: str, *, line: int | None = None, values: int | None = None) -> None:
+    """Refuse, before reading them, the ``n`` points (``values`` numbers) that ``field`` of the
+    file promises when they exceed :func:`max_points`."""
+    limit = max_points()
+    if n > limit or (values is not None and values > limit * _MAX_VALUES_PER_POINT):
+        what = f"{n:,} points" if n > limit else f"{values:,} values ({n:,} rows)"
+        raise InputError(f"{field} says {what}, above the limit of {limit:,} points per file (a sweep holds "
+                         f"well under a million): a corrupt file? If it is real, raise the limit with the "
+                         f"environment variable {MAX_POINTS_ENV}=N", file=path, line=line, key=field)
 
 
 @dataclass(frozen=True, eq=False)
@@ -244,6 +298,7 @@ def _read_bin(path: Path, fmt: str):
     if size % (4 * k):
         raise InputError(f"file size {size} bytes is not a multiple of the {fmt} record size "
                          f"({k} x float32 = {4 * k} bytes); wrong --format?", file=path)
+    _check_points(size // (4 * k), path, "file size")
     flat = np.fromfile(path, dtype="<f4")
     arr = flat.reshape(-1, k)
     problem = _bin_layout_problem(arr, fmt)
@@ -283,14 +338,36 @@ def _bin_layout_problem(arr: np.ndarray, fmt: str) -> str | None:
     return None
 
 
+def _check_array(shape: tuple, path, field: str) -> None:
+    """:func:`_check_points` of an array of ``shape`` (rows: its first axis)."""
+    n = int(shape[0]) if len(shape) else 1
+    _check_points(n, path, field, values=int(np.prod(shape, dtype=object)))
+
+
 def _read_npy(path: Path, fmt: str):
-    arr = np.load(path, allow_pickle=False)
+    # mmap: the header's shape is checked before the data is read (then read from the map)
+    arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    if not isinstance(arr, np.ndarray):  # np.load opens a zip whatever its name
+        arr.close()
+        raise InputError("holds an .npz archive, not one array: --format npz?", file=path)
+    _check_array(arr.shape, path, "shape")
     return _columns(np.asarray(arr), path)
+
+
+def _npz_shape(z, name: str) -> tuple:
+    """The shape of member ``name`` of an open npz, from its header (the data is not read)."""
+    with z.zip.open(name + ".npy") as f:
+        version = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        return read(f)[0]
 
 
 def _read_npz(path: Path, fmt: str):
     with np.load(path, allow_pickle=False) as z:
         keys = set(z.files)
+        for name in ("xyz", "intensity", "laser_number", "ring", "points"):
+            if name in keys:
+                _check_array(_npz_shape(z, name), path, name)
         if "xyz" in keys:
             xyz = np.asarray(z["xyz"])
             if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -381,6 +458,8 @@ def _pcd_points(path: Path) -> int:
         width, height = int(w[0]), int(h[0])
     except (ValueError, IndexError):
         raise InputError("SIZE, COUNT, WIDTH, HEIGHT and POINTS must be whole numbers", file=path) from None
+    _check_points(n, path, "POINTS", line=ln)  # before the data is read or counted
+    _check_points(width * height, path, "WIDTH x HEIGHT", line=ln_w)
     for name, size, typ in zip(names, sizes, field("TYPE")[1]):
         if size not in _PCD_SIZES.get(typ.upper(), ()):
             raise InputError(f"field {name!r} has TYPE {typ} with SIZE {size}", file=path,
@@ -460,6 +539,7 @@ def _ply_points(path: Path) -> int:
         raise InputError("no 'element vertex' in the header", file=path)
     v = names.index("vertex")
     _, n, line, props = elements[v]
+    _check_points(n, path, "element vertex", line=line)
     missing = [c for c in "xyz" if c not in [p[0] for p in props if p]]
     if missing:
         raise InputError(f"vertex has no {missing} property", file=path, line=line, key="element vertex")
@@ -487,7 +567,17 @@ def _ply_points(path: Path) -> int:
 
 def _read_feather(path: Path, fmt: str):
     feather = require("pyarrow.feather")
+    import pyarrow as pa
+
+    try:  # rows from the record batches' metadata (a feather v2 / Arrow IPC file), nothing read
+        with pa.memory_map(str(path)) as src:
+            rows = pa.ipc.open_file(src).count_rows()
+    except (pa.ArrowException, OSError, AttributeError):  # feather v1, an older pyarrow: counted once read
+        rows = None
+    if rows is not None:
+        _check_points(rows, path, "rows")
     table = feather.read_table(str(path))
+    _check_points(table.num_rows, path, "rows")  # before the numpy copies (float64: 3 x 8 bytes a point)
     cols = set(table.column_names)
     missing = [c for c in ("x", "y", "z") if c not in cols]
     if missing:
