@@ -359,8 +359,14 @@ def prune_cache(folder: str | Path, *, keep=(), max_bytes: float | None = None) 
                 continue
             if st.st_mtime != mtime:  # loaded (touched) or rebuilt since it was listed: used
                 continue
-            path.unlink(missing_ok=True)
-            lock.remove()
+            try:
+                path.unlink(missing_ok=True)
+            except OSError:  # another user's file in a sticky folder, an open file on Windows: kept
+                continue
+            try:
+                lock.remove()
+            except OSError:
+                pass
         removed.append(path)
         total -= size
     now = time.time()

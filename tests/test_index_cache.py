@@ -207,3 +207,14 @@ def test_a_builder_waiting_on_a_removed_lock_file_locks_the_new_one(tmp_path):
     pruner.__exit__(None, None, None)
     t.join(5)
     assert got["ino"] == got["path_ino"]
+
+
+@pytest.mark.parametrize("var", [MI.CACHE_MAX_ENV, "BEVCLASSIC_MAX_POINTS"])
+def test_eval_says_a_bad_limit_once_before_it_starts(tmp_path, town, monkeypatch, capsys, var):
+    """Raised inside each sample's localization, a bad value was every sample's error."""
+    ds = _dataset(tmp_path / "ds", town)
+    monkeypatch.setenv(var, "-3")
+    assert main(["eval", str(ds.root), "--out", str(tmp_path / "run"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"bevclassic eval: error: key '{var}'" in err and "'-3'" in err, err
+    assert not (tmp_path / "run" / "predictions.jsonl").exists()

@@ -49,7 +49,7 @@ def segmenter_line(name: str, used: dict[str, int]) -> str:
 def run(args) -> int:
     from .._io import check_out_dir
     from ..config import parse_overrides
-    from ..errors import ConfigError
+    from ..errors import ConfigError, InputError
     from ..evaluation import evaluate, run_summary
     from ..presets import resolve
 
@@ -99,6 +99,15 @@ def run(args) -> int:
 
         Localizer(config)  # a bad stage name or option is a usage error (exit 2)
     except ConfigError as e:
+        print(f"bevclassic eval: error: {e}", file=sys.stderr)
+        return 2
+    try:  # a bad limit in the environment: said once here, not as every sample's error
+        from ..lidar.io import max_points
+        from ..mapindex import cache_max_bytes
+
+        cache_max_bytes()
+        max_points()
+    except InputError as e:
         print(f"bevclassic eval: error: {e}", file=sys.stderr)
         return 2
     try:
