@@ -9,6 +9,12 @@ Writes into a folder::
                          footprint, with its p_2m), the hypotheses (orange arrows +
                          footprints, each with its p_2m) and the ground truth (green
                          arrow) when known
+    places.png           a whole-map place search only: the shortlisted places (dots,
+                         magenta, brighter = nearer in descriptor space), those whose pairs were
+                         rescored at 2 m (rings), the best rescored pairs (numbered), the
+                         answer and the truth, and where the search lost the truth
+                         (``bundle.json`` "place_search",
+                         :func:`~bevclassic.retrieval.pyramid.place_search_verdict`)
     overlay.png          the query projected onto the map at the final pose, around it
     debug_<stage>_<key>.png   every 2D array the retriever / aligner put in its
                          ``debug`` (score or correlation surfaces), as heat maps;
@@ -67,25 +73,39 @@ def jsonable(v: Any, *, max_array: int = 400) -> Any:
     return repr(v)
 
 
+def _map_base(window, size: int = 800) -> tuple[np.ndarray, float]:
+    """The map, darkened so the annotations read, ``size`` px on its long side, and its scale
+    (picture px per raster px). A city's raster is strided before it is coloured: its full
+    resolution would be an RGB copy of GBs for an 800 px picture."""
+    import cv2
+
+    h, w = window.layers.shape[1:]
+    step = max(1, max(h, w) // (2 * size))
+    base = colorize(window.layers[:, ::step, ::step], window.classes)
+    scale = size / max(h, w)
+    img = cv2.resize(base, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+    return (0.6 * img).astype(np.uint8), scale
+
+
 def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | None, size: int = 800) -> np.ndarray:
     import cv2
 
     frame = window.frame
-    base = colorize(window.layers, window.classes)
-    scale = size / max(base.shape[:2])
-    img = cv2.resize(base, (round(base.shape[1] * scale), round(base.shape[0] * scale)),
-                     interpolation=cv2.INTER_AREA)
-    img = (0.6 * img).astype(np.uint8)  # darken the map so the annotations read
+    img, scale = _map_base(window, size)
     scores = np.asarray(result.retrieval.cell_scores, float)
     fin = np.isfinite(scores)
     lo, hi = (float(scores[fin].min()), float(scores[fin].max())) if fin.any() else (0.0, 1.0)
-    for r in range(grid.rows):
+    # a whole city's grid (100 x 100 cells of 50 m) at 800 px: cells of 8 px, too small for a
+    # score and, below 12 px, for their lines
+    x0, y0, x1, y1 = grid.window
+    cell_px = min((x1 - x0) / grid.cols, (y1 - y0) / grid.rows) / frame.resolution * scale
+    for r in range(grid.rows if cell_px >= 12 else 0):
         for c in range(grid.cols):
             x0, y0, x1, y1 = grid.cell_bounds(r, c)
             (u0, v0), (u1, v1) = frame.to_pixel(np.array([[x0, y1], [x1, y0]])) * scale
             p0, p1 = (int(round(u0)), int(round(v0))), (int(round(u1)), int(round(v1)))
             cv2.rectangle(img, p0, p1, (90, 90, 90), 1)
-            if fin[r, c]:
+            if fin[r, c] and cell_px >= 36:
                 t = (scores[r, c] - lo) / max(hi - lo, 1e-12)
                 cv2.putText(img, f"{scores[r, c]:.2f}", (p0[0] + 3, p0[1] + 14), cv2.FONT_HERSHEY_SIMPLEX,
                             0.36, (int(120 + 135 * t), int(120 + 135 * t), 255 - int(100 * t)), 1, cv2.LINE_AA)
@@ -115,6 +135,55 @@ def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | No
         draw_arrow(img, frame, shown, RED, 20.0, scale)
         draw_text(img, frame, shown, f"p={result.p_2m:.2f}", RED, scale)
     return img
+
+
+def _places_picture(window, result: LocalizationResult, truth: Pose2D | None, verdict: dict | None,
+                    size: int = 800) -> np.ndarray:
+    """The first pass of a whole-map place search on the map (``debug["place_search"]``)."""
+    import cv2
+
+    tr = result.retrieval.debug["place_search"]
+    frame = window.frame
+    img, scale = _map_base(window, size)
+
+    def px(xy) -> np.ndarray:
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        return np.round(frame.to_pixel(xy) * scale).astype(int).reshape(-1, 2)
+
+    sxy = np.asarray(tr["shortlist_xy"], float).reshape(-1, 2)
+    n = len(sxy)
+    for k, (u, v) in reversed(list(enumerate(px(sxy)))):  # the nearest in descriptor space on top
+        t = 1.0 - k / max(n - 1, 1)  # magenta, dimmer with the descriptor rank (no class is drawn so)
+        cv2.circle(img, (int(u), int(v)), 2, (int(90 + 165 * t), int(20 + 40 * t), int(90 + 165 * t)), -1)
+    order = np.argsort(-np.asarray(tr["rank_score"], float), kind="stable")[:tr["places_sent"]]
+    for u, v in px(np.asarray(tr["best_xy"], float).reshape(-1, 2)[order]):
+        cv2.circle(img, (int(u), int(v)), 5, WHITE, 1)
+    best = sorted(tr["rescored"], key=lambda p: -p[0])[:10]
+    for i, (score, x, y, yaw) in enumerate(best):
+        (u, v), = px([x, y])
+        cv2.circle(img, (int(u), int(v)), 4, ORANGE, -1)
+        cv2.putText(img, str(i + 1), (int(u) + 5, int(v) - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, ORANGE, 1, cv2.LINE_AA)
+    if truth is not None:
+        draw_arrow(img, frame, truth, GREEN, 60.0, scale)
+    shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
+    if shown is not None:
+        draw_arrow(img, frame, shown, RED, 60.0, scale)
+    lines = [f"{n} places shortlisted (dots), pairs of {tr['places_sent']} rescored at 2 m (rings), "
+             f"best 10 numbered"]
+    if verdict is not None:
+        def rank(key):
+            return "none" if verdict[key] is None else f"#{verdict[key] + 1}"
+        lines += [f"truth's place: {rank('shortlist_rank')} of {n} by descriptor, {rank('order_rank')} in the "
+                  f"4 m order (the first {tr['places_sent']} sent)",
+                  f"truth's pair: {rank('rescored_rank')} of {tr['rescored_pairs']} rescored (the best "
+                  f"{tr['max_pairs']} refined)",
+                  "found" if verdict["stage"] == "found" else f"lost at: {verdict['stage']}"]
+    if "place_second_pass" in result.retrieval.debug:
+        lines.append("a second pass searched further places (not drawn)")
+    band = np.zeros((16 * len(lines) + 8, img.shape[1], 3), np.uint8)
+    for i, text in enumerate(lines):
+        cv2.putText(band, text, (6, 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, WHITE, 1, cv2.LINE_AA)
+    return np.vstack([band, img])
 
 
 def _overlay(window, result: LocalizationResult, truth: Pose2D | None, half_m: float = 75.0) -> np.ndarray | None:
@@ -213,6 +282,16 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     wimg = _window_picture(window, grid, result, truth)
     files["window"] = save_rgb(out / "window.png", wimg).name
     panels.append(label(wimg, "window: cell scores, #1 red, hypotheses orange, truth green"))
+    place_verdict = None
+    if result.retrieval is not None and "place_search" in result.retrieval.debug:
+        from .retrieval.pyramid import place_search_verdict
+
+        shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
+        if truth is not None:
+            place_verdict = place_search_verdict(result.retrieval.debug["place_search"], truth, shown)
+        pimg = _places_picture(window, result, truth, place_verdict)
+        files["places"] = save_rgb(out / "places.png", pimg).name
+        panels.append(label(pimg, "place search: shortlist, rescored, truth green, answer red"))
     ov = _overlay(window, result, truth)
     if ov is not None:
         files["overlay"] = save_rgb(out / "overlay.png", ov).name
@@ -280,6 +359,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
                         "transform": jsonable(a.alignment.transform), "seconds": a.seconds,
                         "chosen": i == result.chosen}
                        for i, a in enumerate(result.aligned)],
+        "place_search": place_verdict,
         "debug": debug_json,
         "files": files,
     }

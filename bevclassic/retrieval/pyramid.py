@@ -73,7 +73,7 @@ from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rsp
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
 from .correlation import build_candidates, default_channels
 
-__all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex"]
+__all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex", "place_search_verdict", "PLACE_STAGES"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -581,8 +581,10 @@ class PyramidRetriever:
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
         reach, rescored, deeper = cfg.fine_search_m, False, None
+        trace = None
         if index.places is not None:
-            pairs, surface, coarse_cells, deeper = self._place_pairs(qc, qf, index, pc, weights, active, support)
+            pairs, surface, coarse_cells, deeper, trace = self._place_pairs(qc, qf, index, pc, weights, active,
+                                                                            support)
             if cfg.place_rescore_pairs > 0:
                 reach, rescored = cfg.place_refine_search_m, True
         else:
@@ -594,6 +596,8 @@ class PyramidRetriever:
         memo = {} if deeper is not None and cfg.place_second_pairs > 0 else None
         out = self._refine(query, qf, qz0, index, pc, first, surface, coarse_cells, weights, active, support, sep,
                            search_m=reach, rescored=rescored, memo=memo)
+        if trace is not None:
+            out.debug["place_search"] = trace
         if deeper is None or cfg.place_second_pairs == 0 or not out.margin < cfg.place_second_margin:
             return out
         # 5. an unsure place search reaches deeper into the places' order: the extra rescored pairs
@@ -606,6 +610,8 @@ class PyramidRetriever:
             out = self._refine(query, qf, qz0, index, pc, merged, surface, coarse_cells, weights, active, support,
                                sep, search_m=reach, rescored=rescored, memo=memo)
         out.debug["place_second_pass"] = second
+        if trace is not None:
+            out.debug["place_search"] = trace
         return out
 
     def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
@@ -643,8 +649,13 @@ class PyramidRetriever:
         (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); ``place_rescore_pairs`` pairs of
         the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`).
 
-        Returns (pairs, surface, cell scores, deeper): ``deeper(n)`` gives the second pass's ``n``
-        next pairs, rescored (None without the rescore or without places)."""
+        Returns (pairs, surface, cell scores, deeper, trace): ``deeper(n)`` gives the second pass's
+        ``n`` next pairs, rescored (None without the rescore or without places); ``trace`` is what
+        the first pass saw, for :func:`place_search_verdict` (``debug["place_search"]``: the
+        shortlisted places' world xy and descriptor distances, each place's best 4 m score, the
+        world xy of its best offset and its rank score with the prior, how many places the rescored
+        pairs came from, and the rescored pairs as (2 m score, x, y, yaw)), or None when the query
+        has no descriptor."""
         cfg = self.config
         # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
         # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
@@ -653,7 +664,7 @@ class PyramidRetriever:
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
-            return [], surface, np.full(pc.grid.shape, -np.inf), None
+            return [], surface, np.full(pc.grid.shape, -np.inf), None, None
         shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
                                             phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
                                             with_distances=True)
@@ -771,10 +782,18 @@ class PyramidRetriever:
             return out[:need]
 
         pairs, used = mode_pairs(first, order[:wanted], wanted if cfg.place_rescore_pairs else math.inf)
+        at = best.argmax(1)
+        trace = {"shortlist_xy": index.places.xy[shortlist], "distance": dist, "coarse_score": best.max(1),
+                 "best_xy": pc.world(ci - t + at // span, cj - t + at % span).astype(np.float32),
+                 "rank_score": rank, "places_sent": int(min(used, len(order))),
+                 "rescored": [], "rescored_pairs": 0, "max_pairs": cfg.max_pairs}
         if cfg.place_rescore_pairs == 0:
-            return pairs, surface, coarse_cells, None
+            return pairs, surface, coarse_cells, None, trace
         by_coarse = sorted(pairs, key=lambda p: -p[0])
         pairs = self._rescore_pairs(qf, index, pc, by_coarse, weights, active, support)
+        xy = pc.world([p[1] for p in pairs], [p[2] for p in pairs]).reshape(-1, 2)
+        trace["rescored"] = [(float(p[0]), float(x), float(y), float(p[3])) for p, (x, y) in zip(pairs, xy)]
+        trace["rescored_pairs"] = len(pairs)
 
         def deeper(n: int) -> list:
             """The next ``n`` pairs of the places' order (the first pass's pairs past its rescore
@@ -803,7 +822,7 @@ class PyramidRetriever:
             more += merged_pairs(parts, need)
             return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
 
-        return pairs, surface, coarse_cells, deeper
+        return pairs, surface, coarse_cells, deeper, trace
 
     def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support, *,
                        limit: int | None = None):
@@ -1162,6 +1181,56 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
+
+
+#: where a whole-map place search can lose the truth, in the order the search meets them
+PLACE_STAGES = ("found", "shortlist", "not sent", "rescore", "rescore rank", "refine/re-rank")
+
+
+def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0, pair_m: float = 6.0,
+                         pair_deg: float = 15.0, found_m: float = 2.0) -> dict:
+    """Where a place search (its ``debug["place_search"]`` trace) met the true pose ``truth``,
+    and where it lost it when the answer ``pose`` is more than ``found_m`` off.
+
+    ``shortlist_rank``: the descriptor rank of the first shortlisted place within ``near_m`` of
+    the truth; ``order_rank``: the rank, in the order the places' pairs are sent to the 2 m
+    rescore (best 4 m score less the prior), of the first place whose best 4 m offset is within
+    ``pair_m`` of it (``places_sent`` of them were sent); ``rescored_rank``: the rank by 2 m score
+    of the first rescored pair within ``pair_m`` and ``pair_deg`` of it (the best ``max_pairs`` are
+    refined). None: no such place or pair. ``stage`` is the first of :data:`PLACE_STAGES` that
+    failed (or "found"). Counts the first pass: a second pass (``debug["place_second_pass"]``)
+    searches further places of the same order."""
+    tx, ty, tyaw = float(truth.x), float(truth.y), float(truth.yaw)
+
+    def first(mask) -> int | None:
+        hit = np.flatnonzero(mask)
+        return int(hit[0]) if len(hit) else None
+
+    sxy = np.asarray(trace["shortlist_xy"], float).reshape(-1, 2)
+    shortlist = first(np.hypot(sxy[:, 0] - tx, sxy[:, 1] - ty) <= near_m)
+    order = np.argsort(-np.asarray(trace["rank_score"], float), kind="stable")
+    bxy = np.asarray(trace["best_xy"], float).reshape(-1, 2)[order]
+    by_order = first(np.hypot(bxy[:, 0] - tx, bxy[:, 1] - ty) <= pair_m)
+    res = sorted(trace["rescored"], key=lambda p: -p[0])
+    rescored = first([math.hypot(x - tx, y - ty) <= pair_m
+                      and abs(math.degrees(math.remainder(yaw - tyaw, 2 * math.pi))) <= pair_deg
+                      for _, x, y, yaw in res])
+    error = None if pose is None else math.hypot(pose.x - tx, pose.y - ty)
+    if error is not None and error <= found_m:
+        stage = "found"
+    elif shortlist is None:
+        stage = "shortlist"
+    elif by_order is None or by_order >= trace["places_sent"]:
+        stage = "not sent"
+    elif rescored is None:
+        stage = "rescore"
+    elif rescored >= trace["max_pairs"]:
+        stage = "rescore rank"
+    else:
+        stage = "refine/re-rank"
+    return {"stage": stage, "error_m": error, "shortlist_rank": shortlist, "shortlisted": len(sxy),
+            "order_rank": by_order, "places_sent": int(trace["places_sent"]), "rescored_rank": rescored,
+            "rescored_pairs": int(trace["rescored_pairs"]), "max_pairs": int(trace["max_pairs"])}
 
 
 def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
