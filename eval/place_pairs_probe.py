@@ -14,7 +14,9 @@ of ``fast``) with the place search's steps recorded, and prints per query:
 - ``resc``: its rank after the rescore (``max_pairs`` best are refined),
 - the final error and, from ``--ref`` (a ``city_variants.py --json`` file), the window's.
 
-and a table of where the queries the window finds and the place search misses were lost. Every
+and a table of where the queries the window finds and the place search misses were lost (the
+stage of :func:`bevclassic.retrieval.pyramid.place_search_verdict`, as ``bevclassic localize`` names
+it, from the retrieval's own trace; found: within 1 m). Every
 step is the first pass's: an unsure query's second pass (``place_second_pairs``) filters and
 rescores a deeper shortlist too, and ``2nd`` marks the queries that took it.
 ``--json`` also keeps, per query, every shortlisted place's best 4 m score, descriptor distance
@@ -55,6 +57,7 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
     from bevclassic.presets import preset
     from bevclassic.retrieval import places as P
     from bevclassic.retrieval import pyramid as PY
+    from bevclassic.retrieval.pyramid import place_search_verdict
 
     ds = Dataset(path)
     samples = list(ds)[:n]
@@ -157,22 +160,15 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
                     row["pair_dd"] = [float(dd[place_of[(int(p[1]), int(p[2]))]]) if (int(p[1]), int(p[2])) in place_of
                                       else math.nan for p in fed]
                     row["pair_hit"] = hits
+            # the stage that lost the truth, as bevclassic localize's bundle names it (found: within 1 m)
+            trace = r.retrieval.debug.get("place_search") if r.retrieval is not None else None
+            row["stage"] = ("found" if err <= 1.0 else "shortlist") if trace is None else \
+                place_search_verdict(trace, s.pose, r.pose, found_m=1.0, near_m=near_m, pair_m=pair_m,
+                                     pair_deg=pair_deg)["stage"]
             rows.append(row)
     finally:
         P.local_matched_filter, P.PlaceIndex.best, PY.PyramidRetriever._rescore_pairs = lmf, best, rescore
     return rows
-
-
-def stage(r: dict, candidates: int, max_pairs: int) -> str:
-    if r["err"] <= 1.0:
-        return "found"
-    if r["desc"] >= candidates:
-        return "shortlist"
-    if r["sent"] == math.inf:
-        return "not sent"
-    if r["resc"] >= max_pairs:
-        return "rescore rank"
-    return "refine/rerank"
 
 
 def prior_table(rows: list[dict], weights=(0.0, 0.1, 0.2, 0.3, 0.5, 1.0), ks=(5, 20, 50, 150, 300)) -> list[str]:
@@ -228,8 +224,7 @@ def main(argv=None) -> int:
               "a second pass ran)")
         for r in rows:
             r["win"] = win.get(r["id"], math.nan)
-            st = stage(r, cfg.place_candidates, cfg.max_pairs)
-            r["stage"] = st
+            st = r["stage"]
             if st != "found":
                 print(f"  {r['id']:15s} {r['err']:7.1f} {r['win']:7.1f} {r['desc']:6} {r['coarse']:6} "
                       f"({r.get('coarse_desc', '-')}) {r['cut']:4} {r['sent']:4}/{r['n_sent']:<4} {r['resc']:5}   {st}"
