@@ -199,8 +199,16 @@ def _overlay(window, result: LocalizationResult, truth: Pose2D | None, half_m: f
     b = (pose.x - half_m, pose.y - half_m, pose.x + half_m, pose.y + half_m)
     b = tuple(grid_steps(v, 0.0, r, "nearest") * r for v in b)
     sub = MapFrame(b, r)
-    m_from_w = pixel_transform(sub.pixel_from_world(), Pose2D.identity(), window.frame.pixel_from_world())
-    mp = warp_layers(window.layers.astype(np.float32), m_from_w, sub.shape, interpolation="nearest")
+    # only the map around the pose is warped: the whole of a city's raster as float32 was 2.4 GB
+    # for a 150 m picture (a 25 km2 bundle peaked at 3.9 GB)
+    fx0, fy0, fx1, fy1 = window.frame.bounds
+    clip = (max(b[0], fx0), max(b[1], fy0), min(b[2], fx1), min(b[3], fy1))
+    if clip[0] < clip[2] and clip[1] < clip[3]:
+        rs, cs, near = window.frame.crop_slices(clip)
+        m_from_w = pixel_transform(sub.pixel_from_world(), Pose2D.identity(), near.pixel_from_world())
+        mp = warp_layers(window.layers[:, rs, cs].astype(np.float32), m_from_w, sub.shape, interpolation="nearest")
+    else:  # the pose is off the map: no map to show under the query
+        mp = np.zeros((len(window.classes),) + sub.shape, np.float32)
     q_to_sub = pixel_transform(sub.pixel_from_world(), pose, result.query.frame.pixel_from_ego())
     ql = warp_layers(result.query.layers, q_to_sub, sub.shape, interpolation="nearest")
     qv = warp_layers(result.query.valid.astype(np.float32), q_to_sub, sub.shape, interpolation="nearest") > 0.5

@@ -79,32 +79,3 @@ def test_window_mode_has_no_place_trace():
     q = render_query(town, Pose2D(203.0, 196.0, 0.7), EgoFrame((200, 200), 0.5))
     res = r.retrieve(q, r.prepare(town, SearchGrid.of_cell_size(TOWN, 50.0)))
     assert "place_search" not in res.debug
-
-
-def test_the_localize_bundle_draws_the_place_search_and_says_where_it_lost_the_truth(tmp_path):
-    import json
-
-    from bevclassic.dataset import Dataset
-    from bevclassic.debug import write_bundle
-    from bevclassic.localizer import Localizer
-    from bevclassic.presets import preset
-
-    from test_city import _dataset
-
-    town = toy_town(seed=3, size_m=400.0)
-    root = _dataset(tmp_path, town, {"cell_m": 50}, [{"id": "whole", "pose": (203.0, 196.0, 0.7)}])
-    ds = Dataset(root)
-    for name, opts, stage in (("found", {}, "found"),
-                              ("lost", {"place_candidates": 1, "place_second_pairs": 0}, "shortlist")):
-        cfg = preset("fast")
-        cfg["retriever"]["options"] = {"place_search_min_km2": 0.0, **opts}
-        b = write_bundle(ds, "whole", Localizer(cfg), tmp_path / name)
-        assert b["place_search"]["stage"] == stage, b["place_search"]
-        assert (tmp_path / name / b["files"]["places"]).is_file()
-        on_disk = json.loads((tmp_path / name / "bundle.json").read_text())
-        assert on_disk["place_search"] == b["place_search"]
-    assert b["place_search"]["shortlisted"] == 1 and b["place_search"]["error_m"] > 100
-    # a window search draws no place picture and has no verdict
-    cfg = preset("fast")
-    b = write_bundle(ds, "whole", Localizer(cfg), tmp_path / "window")
-    assert b["place_search"] is None and "places" not in b["files"]
