@@ -11,7 +11,7 @@ Writes into a folder::
                          arrow) when known
     places.png           a whole-map place search only: the shortlisted places (dots,
                          magenta, brighter = nearer in descriptor space), those whose pairs were
-                         rescored at 2 m (rings), the best rescored pairs (numbered), the
+                         scored for the refine (rings), the best of those pairs (numbered), the
                          answer and the truth, and where the search lost the truth
                          (``bundle.json`` "place_search",
                          :func:`~bevclassic.retrieval.pyramid.place_search_verdict`)
@@ -73,6 +73,11 @@ def jsonable(v: Any, *, max_array: int = 400) -> Any:
     return repr(v)
 
 
+def _shown_pose(result: LocalizationResult) -> Pose2D | None:
+    """The pose a picture draws: the one written, else a declined alignment's (drawn, not scored)."""
+    return result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
+
+
 def _map_base(window, size: int = 800) -> tuple[np.ndarray, float]:
     """The map, darkened so the annotations read, ``size`` px on its long side, and its scale
     (picture px per raster px). A city's raster is strided before it is coloured: its full
@@ -129,7 +134,7 @@ def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | No
             draw_footprint(img, frame, h.pose, result.query.frame, ORANGE, scale)
             draw_arrow(img, frame, h.pose, ORANGE, 20.0, scale)
             draw_text(img, frame, h.pose, f"H{i + 1} p={h.p_2m:.2f}", ORANGE, scale, row=i + 1)
-    shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
+    shown = _shown_pose(result)
     if shown is not None and result.query is not None:
         draw_footprint(img, frame, shown, result.query.frame, RED, scale)
         draw_arrow(img, frame, shown, RED, 20.0, scale)
@@ -158,28 +163,28 @@ def _places_picture(window, result: LocalizationResult, truth: Pose2D | None, ve
     order = np.argsort(-np.asarray(tr["rank_score"], float), kind="stable")[:tr["places_sent"]]
     for u, v in px(np.asarray(tr["best_xy"], float).reshape(-1, 2)[order]):
         cv2.circle(img, (int(u), int(v)), 5, WHITE, 1)
-    best = sorted(tr["rescored"], key=lambda p: -p[0])[:10]
+    best = sorted(list(tr["pairs"]) + list(tr.get("second_pairs") or []), key=lambda p: -p[0])[:10]
     for i, (score, x, y, yaw) in enumerate(best):
         (u, v), = px([x, y])
         cv2.circle(img, (int(u), int(v)), 4, ORANGE, -1)
         cv2.putText(img, str(i + 1), (int(u) + 5, int(v) - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, ORANGE, 1, cv2.LINE_AA)
     if truth is not None:
         draw_arrow(img, frame, truth, GREEN, 60.0, scale)
-    shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
+    shown = _shown_pose(result)
     if shown is not None:
         draw_arrow(img, frame, shown, RED, 60.0, scale)
-    lines = [f"{n} places shortlisted (dots), pairs of {tr['places_sent']} rescored at 2 m (rings), "
-             f"best 10 numbered"]
+    scored = "rescored at 2 m" if tr["rescore"] else "scored at 4 m"
+    pool = len(tr["pairs"]) + len(tr.get("second_pairs") or [])
+    lines = [f"{n} places shortlisted (dots), the pairs of {tr['places_sent']} {scored} (rings), best 10 "
+             "numbered" + (f"; a second pass added {len(tr['second_pairs'])} pairs of further places"
+                           if tr.get("second_pairs") is not None else "")]
     if verdict is not None:
         def rank(key):
             return "none" if verdict[key] is None else f"#{verdict[key] + 1}"
         lines += [f"truth's place: {rank('shortlist_rank')} of {n} by descriptor, {rank('order_rank')} in the "
-                  f"4 m order (the first {tr['places_sent']} sent)",
-                  f"truth's pair: {rank('rescored_rank')} of {tr['rescored_pairs']} rescored (the best "
-                  f"{tr['max_pairs']} refined)",
+                  f"4 m order (the first {tr['places_sent']} offer their pairs)",
+                  f"truth's pair: {rank('pair_rank')} of {pool} (the best {tr['max_pairs']} refined)",
                   "found" if verdict["stage"] == "found" else f"lost at: {verdict['stage']}"]
-    if "place_second_pass" in result.retrieval.debug:
-        lines.append("a second pass searched further places (not drawn)")
     band = np.zeros((16 * len(lines) + 8, img.shape[1], 3), np.uint8)
     for i, text in enumerate(lines):
         cv2.putText(band, text, (6, 16 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, WHITE, 1, cv2.LINE_AA)
@@ -294,9 +299,8 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     if result.retrieval is not None and "place_search" in result.retrieval.debug:
         from .retrieval.pyramid import place_search_verdict
 
-        shown = result.pose if result.pose is not None else (result.alignment.pose if result.alignment else None)
-        if truth is not None:
-            place_verdict = place_search_verdict(result.retrieval.debug["place_search"], truth, shown)
+        if truth is not None:  # the pose written (None when declined), not a declined alignment's
+            place_verdict = place_search_verdict(result.retrieval.debug["place_search"], truth, result.pose)
         pimg = _places_picture(window, result, truth, place_verdict)
         files["places"] = save_rgb(out / "places.png", pimg).name
         panels.append(label(pimg, "place search: shortlist, rescored, truth green, answer red"))

@@ -16,7 +16,8 @@ of ``fast``) with the place search's steps recorded, and prints per query:
 
 and a table of where the queries the window finds and the place search misses were lost (the
 stage of :func:`bevclassic.retrieval.pyramid.place_search_verdict`, as ``bevclassic localize`` names
-it, from the retrieval's own trace; found: within 1 m). Every
+it, from the retrieval's own trace; found: within 1 m; it orders the places with the prior, as the
+search does, where the ``coarse`` column uses the 4 m score alone). Every
 step is the first pass's: an unsure query's second pass (``place_second_pairs``) filters and
 rescores a deeper shortlist too, and ``2nd`` marks the queries that took it.
 ``--json`` also keeps, per query, every shortlisted place's best 4 m score, descriptor distance
@@ -162,9 +163,9 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
                     row["pair_hit"] = hits
             # the stage that lost the truth, as bevclassic localize's bundle names it (found: within 1 m)
             trace = r.retrieval.debug.get("place_search") if r.retrieval is not None else None
-            row["stage"] = ("found" if err <= 1.0 else "shortlist") if trace is None else \
-                place_search_verdict(trace, s.pose, r.pose, found_m=1.0, near_m=near_m, pair_m=pair_m,
-                                     pair_deg=pair_deg)["stage"]
+            row["stage"] = ("found" if err <= 1.0 else "no descriptor") if trace is None else \
+                place_search_verdict(trace, s.pose, r.pose if r.ok else None, found_m=1.0, near_m=near_m,
+                                     pair_m=pair_m, pair_deg=pair_deg)["stage"]
             rows.append(row)
     finally:
         P.local_matched_filter, P.PlaceIndex.best, PY.PyramidRetriever._rescore_pairs = lmf, best, rescore
@@ -220,8 +221,8 @@ def main(argv=None) -> int:
         rows = run_town(d, n, options, a.near_m, a.pair_m, a.pair_deg)
         win = {x["id"]: x["err"] for x in ref.get(spec, {}).get("window", [])}
         print(f"town seed {seed}, {side} m, {n} queries: R@1m {sum(r['err'] <= 1 for r in rows)}")
-        print("  id              err(m)  win(m)   desc  coarse (desc) cut  sent/n   resc   stage (of the first pass; 2nd: "
-              "a second pass ran)")
+        print("  id              err(m)  win(m)   desc  coarse (desc) cut  sent/n   resc   stage (2nd: a second pass ran, its pairs count; "
+              "the other columns are the first pass's)")
         for r in rows:
             r["win"] = win.get(r["id"], math.nan)
             st = r["stage"]

@@ -13,6 +13,7 @@ from bevclassic.retrieval.pyramid import PLACE_STAGES, PyramidRetriever, place_s
 from test_retrieval import toy_town
 
 TOWN = (0.0, 0.0, 400.0, 400.0)
+POSES = (Pose2D(203.0, 196.0, 0.7), Pose2D(120.0, 261.0, -2.0), Pose2D(301.0, 110.0, 2.5))
 
 
 def _search(pose, **opts):
@@ -23,48 +24,72 @@ def _search(pose, **opts):
 
 
 def test_the_trace_shows_the_truth_through_every_stage_of_a_found_query():
-    pose = Pose2D(203.0, 196.0, 0.7)
+    pose = POSES[0]
     r, res = _search(pose)
     tr = res.debug["place_search"]
-    cfg = r.config
-    n = len(tr["shortlist_xy"])
-    assert n == min(cfg.place_candidates, n) and len(tr["distance"]) == len(tr["coarse_score"]) == n
+    # the toy town has ~260 places: the shortlist holds them all, fewer than place_candidates
+    assert len(tr["shortlist_xy"]) == len(tr["distance"]) == len(tr["coarse_score"]) > 200
     assert np.all(np.diff(tr["distance"]) >= -1e-4)  # the shortlist in descriptor order
-    assert 0 < tr["places_sent"] <= n and 0 < tr["rescored_pairs"] <= cfg.place_rescore_pairs
+    # the first pass rescored place_rescore_pairs pairs, each at a 2 m pose within the reach of a
+    # place's 4 m search, from fewer places (each offers its heading modes)
+    assert tr["rescore"] and len(tr["pairs"]) == r.config.place_rescore_pairs
+    assert r.config.place_rescore_pairs // r.config.headings_per_peak <= tr["places_sent"] < len(tr["shortlist_xy"])
     v = place_search_verdict(tr, pose, res.best.pose)
-    assert v["stage"] == "found" and v["error_m"] < 1.0
-    # the truth's place is shortlisted near the top, sent, and its pair is the best rescored one
-    assert v["shortlist_rank"] is not None and v["shortlist_rank"] < 20
-    assert v["order_rank"] is not None and v["order_rank"] < v["places_sent"]
-    assert v["rescored_rank"] == 0
-    best = max(tr["rescored"], key=lambda p: p[0])
+    assert v["stage"] == "found" and v["error_m"] < 1.0 and not v["second_pass"]
+    assert v["shortlist_rank"] == 1 and v["order_rank"] == 0 and v["pair_rank"] == 0
+    best = max(tr["pairs"], key=lambda p: p[0])
     assert math.hypot(best[1] - pose.x, best[2] - pose.y) < 1.5
 
 
+def test_the_places_that_offer_pairs_are_the_first_of_the_searchs_order_with_its_prior():
+    # every rescored pair lies within the rescore's reach of the best 4 m offset of one of the first
+    # places_sent places in the order of best 4 m score less the prior (place_prior_weight), which
+    # is not the order of the 4 m score alone
+    r, res = _search(POSES[1])
+    tr = res.debug["place_search"]
+    order = np.argsort(-np.asarray(tr["rank_score"]), kind="stable")
+    alone = np.argsort(-np.asarray(tr["coarse_score"]), kind="stable")
+    sent = np.asarray(tr["best_xy"])[order[:tr["places_sent"]]]
+    not_sent = np.asarray(tr["best_xy"])[order[tr["places_sent"]:]]
+    reach = math.hypot(r.config.place_rescore_m, r.config.place_rescore_m) + 1e-6
+    for _, x, y, _ in tr["pairs"]:
+        assert np.hypot(*(sent - [x, y]).T).min() <= reach
+    assert set(order[:tr["places_sent"]]) != set(alone[:tr["places_sent"]])
+    assert len(not_sent) > 0
+
+
 def test_the_verdict_names_the_stage_that_lost_the_truth():
-    pose = Pose2D(203.0, 196.0, 0.7)
+    pose = POSES[0]
     _, res = _search(pose)
     tr = res.debug["place_search"]
     far = Pose2D(pose.x + 150.0, pose.y, pose.yaw)  # an answer 150 m off
     assert place_search_verdict(tr, pose, far)["stage"] == "refine/re-rank"
-    # the truth's pair ranked past what the refine takes
-    assert place_search_verdict({**tr, "max_pairs": 0}, pose, far)["stage"] == "rescore rank"
-    # the rescore moved every pair off the truth
-    assert place_search_verdict({**tr, "rescored": [(0.9, pose.x + 40.0, pose.y, pose.yaw)]}, pose,
-                                far)["stage"] == "rescore"
-    # its place ranked after the places whose pairs were sent
-    assert place_search_verdict({**tr, "places_sent": 0}, pose, far)["stage"] == "not sent"
-    # a truth no shortlisted place is near
-    elsewhere = Pose2D(-500.0, -500.0, 0.0)
-    v = place_search_verdict(tr, elsewhere, far)
+    assert place_search_verdict({**tr, "max_pairs": 0}, pose, far)["stage"] == "pair rank"
+    off = [(0.9, pose.x + 40.0, pose.y, pose.yaw)]  # every pair away from the truth
+    assert place_search_verdict({**tr, "pairs": off}, pose, far)["stage"] == "pair"
+    assert place_search_verdict({**tr, "pairs": off, "places_sent": 0}, pose, far)["stage"] == "not sent"
+    # the order is the search's (4 m score less the prior), not the 4 m score alone: the truth's
+    # place last by rank score though first by 4 m score was not sent
+    at = np.hypot(*(np.asarray(tr["best_xy"]) - [pose.x, pose.y]).T) <= 6.0
+    demoted = np.where(at, -1e9, np.asarray(tr["rank_score"]))
+    first_4m = np.where(at, 1e9, np.asarray(tr["coarse_score"]))
+    v = place_search_verdict({**tr, "pairs": off, "rank_score": demoted, "coarse_score": first_4m}, pose, far)
+    assert v["stage"] == "not sent" and v["order_rank"] >= len(demoted) - at.sum()
+    moved = np.asarray(tr["best_xy"]) + 30.0  # no place's 4 m offset at the truth
+    assert place_search_verdict({**tr, "pairs": off, "best_xy": moved}, pose, far)["stage"] == "4 m offset"
+    v = place_search_verdict(tr, Pose2D(-500.0, -500.0, 0.0), far)
     assert v["stage"] == "shortlist" and v["shortlist_rank"] is None
-    assert set(PLACE_STAGES) >= {place_search_verdict(tr, pose, p)["stage"] for p in (far, pose)}
+    # a second pass's pair at the truth counts, ranked among the first pass's
+    v = place_search_verdict({**tr, "pairs": off, "second_pairs": [(0.95, pose.x, pose.y, pose.yaw)]}, pose, far)
+    assert v["stage"] == "refine/re-rank" and v["pair_rank"] == 0 and v["second_pass"]
+    assert place_search_verdict(tr, pose, None)["stage"] == "refine/re-rank"  # no answer written
+    assert {place_search_verdict(tr, pose, p)["stage"] for p in (far, pose)} <= set(PLACE_STAGES)
 
 
 def test_a_shortlist_too_short_for_the_truth_loses_it_there_and_says_so():
     # in this town the descriptor ranks the truth's place second: a shortlist of one place answers
     # 150 m off and the verdict blames the shortlist; one of three finds it
-    pose = Pose2D(203.0, 196.0, 0.7)
+    pose = POSES[0]
     _, one = _search(pose, place_candidates=1, place_second_pairs=0)
     v = place_search_verdict(one.debug["place_search"], pose, one.best.pose)
     assert v["stage"] == "shortlist" and v["shortlist_rank"] is None and v["error_m"] > 100.0
@@ -73,9 +98,20 @@ def test_a_shortlist_too_short_for_the_truth_loses_it_there_and_says_so():
     assert v["stage"] == "found" and v["shortlist_rank"] == 1 and v["error_m"] < 1.0
 
 
+def test_without_the_rescore_the_pairs_are_the_4m_ones_the_refine_takes():
+    r, res = _search(POSES[2], place_rescore_pairs=0)
+    tr = res.debug["place_search"]
+    # the best max_pairs places offer all their heading modes, and the refine takes the best max_pairs
+    assert not tr["rescore"] and tr["places_sent"] == r.config.max_pairs
+    assert len(tr["pairs"]) >= r.config.max_pairs
+    assert max(p[0] for p in tr["pairs"]) == max(tr["coarse_score"])  # 4 m scores, not 2 m ones
+    v = place_search_verdict(tr, POSES[2], res.best.pose)
+    assert v["stage"] == "found" and not v["rescore"] and v["pair_rank"] < r.config.max_pairs
+
+
 def test_window_mode_has_no_place_trace():
     town = toy_town(seed=3, size_m=400.0)
     r = PyramidRetriever()  # 0.16 km2 is below place_search_min_km2: the exhaustive window search
-    q = render_query(town, Pose2D(203.0, 196.0, 0.7), EgoFrame((200, 200), 0.5))
+    q = render_query(town, POSES[0], EgoFrame((200, 200), 0.5))
     res = r.retrieve(q, r.prepare(town, SearchGrid.of_cell_size(TOWN, 50.0)))
     assert "place_search" not in res.debug

@@ -611,6 +611,8 @@ class PyramidRetriever:
                                sep, search_m=reach, rescored=rescored, memo=memo)
         out.debug["place_second_pass"] = second
         if trace is not None:
+            # the extra pairs competed with the first pass's for the refine's max_pairs
+            trace = dict(trace, second_pairs=_world_pairs(pc, extra))
             out.debug["place_search"] = trace
         return out
 
@@ -651,11 +653,15 @@ class PyramidRetriever:
 
         Returns (pairs, surface, cell scores, deeper, trace): ``deeper(n)`` gives the second pass's
         ``n`` next pairs, rescored (None without the rescore or without places); ``trace`` is what
-        the first pass saw, for :func:`place_search_verdict` (``debug["place_search"]``: the
-        shortlisted places' world xy and descriptor distances, each place's best 4 m score, the
-        world xy of its best offset and its rank score with the prior, how many places the rescored
-        pairs came from, and the rescored pairs as (2 m score, x, y, yaw)), or None when the query
-        has no descriptor."""
+        the first pass saw, for :func:`place_search_verdict` (``debug["place_search"]``):
+        ``shortlist_xy`` / ``distance`` the shortlisted places' world xy and descriptor distances
+        (descriptor order), ``coarse_score`` / ``best_xy`` each place's best 4 m score and the world xy
+        of that offset, ``rank_score`` the score less the prior that orders them, ``places_sent`` how
+        many places of that order offered their heading-mode pairs (with the rescore, its best
+        ``place_rescore_pairs`` by 4 m score are rescored: a place near the cut may offer pairs that
+        are not), ``pairs`` the pairs that compete for the refine's ``max_pairs`` as (score, x, y,
+        yaw): 2 m scores with the rescore (``rescore`` True), 4 m ones without; a second pass adds
+        ``second_pairs`` (:meth:`retrieve`). None when the query has no descriptor."""
         cfg = self.config
         # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
         # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
@@ -786,14 +792,13 @@ class PyramidRetriever:
         trace = {"shortlist_xy": index.places.xy[shortlist], "distance": dist, "coarse_score": best.max(1),
                  "best_xy": pc.world(ci - t + at // span, cj - t + at % span).astype(np.float32),
                  "rank_score": rank, "places_sent": int(min(used, len(order))),
-                 "rescored": [], "rescored_pairs": 0, "max_pairs": cfg.max_pairs}
+                 "rescore": cfg.place_rescore_pairs > 0, "max_pairs": cfg.max_pairs}
         if cfg.place_rescore_pairs == 0:
+            trace["pairs"] = _world_pairs(pc, pairs)
             return pairs, surface, coarse_cells, None, trace
         by_coarse = sorted(pairs, key=lambda p: -p[0])
         pairs = self._rescore_pairs(qf, index, pc, by_coarse, weights, active, support)
-        xy = pc.world([p[1] for p in pairs], [p[2] for p in pairs]).reshape(-1, 2)
-        trace["rescored"] = [(float(p[0]), float(x), float(y), float(p[3])) for p, (x, y) in zip(pairs, xy)]
-        trace["rescored_pairs"] = len(pairs)
+        trace["pairs"] = _world_pairs(pc, pairs)
 
         def deeper(n: int) -> list:
             """The next ``n`` pairs of the places' order (the first pass's pairs past its rescore
@@ -1184,26 +1189,41 @@ class PyramidRetriever:
 
 
 #: where a whole-map place search can lose the truth, in the order the search meets them
-PLACE_STAGES = ("found", "shortlist", "not sent", "rescore", "rescore rank", "refine/re-rank")
+PLACE_STAGES = ("found", "shortlist", "4 m offset", "not sent", "pair", "pair rank", "refine/re-rank")
+
+
+def _world_pairs(pc, pairs) -> list[tuple[float, float, float, float]]:
+    """Pairs (score, position row, column, yaw) as (score, world x, world y, yaw)."""
+    xy = pc.world([p[1] for p in pairs], [p[2] for p in pairs]).reshape(-1, 2)
+    return [(float(p[0]), float(x), float(y), float(p[3])) for p, (x, y) in zip(pairs, xy)]
 
 
 def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0, pair_m: float = 6.0,
                          pair_deg: float = 15.0, found_m: float = 2.0) -> dict:
     """Where a place search (its ``debug["place_search"]`` trace) met the true pose ``truth``,
-    and where it lost it when the answer ``pose`` is more than ``found_m`` off.
+    and where it lost it when the answer ``pose`` (None: no answer) is more than ``found_m`` off.
 
     ``shortlist_rank``: the descriptor rank of the first shortlisted place within ``near_m`` of
-    the truth; ``order_rank``: the rank, in the order the places' pairs are sent to the 2 m
-    rescore (best 4 m score less the prior), of the first place whose best 4 m offset is within
-    ``pair_m`` of it (``places_sent`` of them were sent); ``rescored_rank``: the rank by 2 m score
-    of the first rescored pair within ``pair_m`` and ``pair_deg`` of it (the best ``max_pairs`` are
-    refined). None: no such place or pair. ``stage`` is the first of :data:`PLACE_STAGES` that
-    failed (or "found"). Counts the first pass: a second pass (``debug["place_second_pass"]``)
-    searches further places of the same order."""
+    the truth; ``order_rank``: the rank, in the order the places offer their pairs (best 4 m score
+    less the prior), of the first place whose best 4 m offset is within ``pair_m`` of it
+    (``places_sent`` of them offered theirs); ``pair_rank``: the rank by score of the first pair
+    within ``pair_m`` and ``pair_deg`` of it among those that competed for the refine (the first
+    pass's and a second pass's; the best ``max_pairs`` are refined). None: no such place or pair.
+    ``stage`` is the first of :data:`PLACE_STAGES` that failed, or "found":
+
+    - a pair at the truth competed: "pair rank" (ranked past ``max_pairs``) or "refine/re-rank";
+    - else "shortlist" (no place near the truth), "4 m offset" (one is, but no place's best 4 m
+      offset is at the truth), "not sent" (that place ranked past ``places_sent``) or "pair" (it
+      offered its pairs, but none reached the refine at the truth: the 2 m rescore moved it,
+      its heading modes missed the truth's, or the rescore's budget cut it).
+
+    A second pass that reached places past the first's (``second_pairs``) finds the truth's pair
+    in those pairs; its deeper shortlist is not in the trace, so a truth it found keeps the first
+    pass's ranks."""
     tx, ty, tyaw = float(truth.x), float(truth.y), float(truth.yaw)
 
     def first(mask) -> int | None:
-        hit = np.flatnonzero(mask)
+        hit = np.flatnonzero(np.asarray(mask, bool))
         return int(hit[0]) if len(hit) else None
 
     sxy = np.asarray(trace["shortlist_xy"], float).reshape(-1, 2)
@@ -1211,26 +1231,28 @@ def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0,
     order = np.argsort(-np.asarray(trace["rank_score"], float), kind="stable")
     bxy = np.asarray(trace["best_xy"], float).reshape(-1, 2)[order]
     by_order = first(np.hypot(bxy[:, 0] - tx, bxy[:, 1] - ty) <= pair_m)
-    res = sorted(trace["rescored"], key=lambda p: -p[0])
-    rescored = first([math.hypot(x - tx, y - ty) <= pair_m
-                      and abs(math.degrees(math.remainder(yaw - tyaw, 2 * math.pi))) <= pair_deg
-                      for _, x, y, yaw in res])
+    second = trace.get("second_pairs")
+    pool = sorted(list(trace["pairs"]) + list(second or []), key=lambda p: -p[0])
+    pair = first([math.hypot(x - tx, y - ty) <= pair_m
+                  and abs(math.degrees(math.remainder(yaw - tyaw, 2 * math.pi))) <= pair_deg
+                  for _, x, y, yaw in pool])
     error = None if pose is None else math.hypot(pose.x - tx, pose.y - ty)
     if error is not None and error <= found_m:
         stage = "found"
+    elif pair is not None:
+        stage = "pair rank" if pair >= trace["max_pairs"] else "refine/re-rank"
     elif shortlist is None:
         stage = "shortlist"
-    elif by_order is None or by_order >= trace["places_sent"]:
+    elif by_order is None:
+        stage = "4 m offset"
+    elif by_order >= trace["places_sent"]:
         stage = "not sent"
-    elif rescored is None:
-        stage = "rescore"
-    elif rescored >= trace["max_pairs"]:
-        stage = "rescore rank"
     else:
-        stage = "refine/re-rank"
+        stage = "pair"
     return {"stage": stage, "error_m": error, "shortlist_rank": shortlist, "shortlisted": len(sxy),
-            "order_rank": by_order, "places_sent": int(trace["places_sent"]), "rescored_rank": rescored,
-            "rescored_pairs": int(trace["rescored_pairs"]), "max_pairs": int(trace["max_pairs"])}
+            "order_rank": by_order, "places_sent": int(trace["places_sent"]), "pair_rank": pair,
+            "pairs": len(pool), "rescore": bool(trace["rescore"]), "second_pass": second is not None,
+            "max_pairs": int(trace["max_pairs"])}
 
 
 def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
