@@ -46,10 +46,12 @@ def test_ply_header_promising_too_many_vertices_is_refused(tmp_path):
 
 def test_every_format_honours_a_lowered_cap_and_reads_at_it(tmp_path, monkeypatch):
     xyz, inten, ring = _sweep(300)
+    import importlib.util
+
     files = {}
-    pytest.importorskip("open3d")
-    files["POINTS"] = write_pcd(tmp_path / "s.pcd", xyz, {"intensity": inten})
-    files["element vertex"] = write_ply(tmp_path / "s.ply", xyz, {"intensity": inten})
+    if importlib.util.find_spec("open3d") is not None:  # .pcd / .ply are read with it; the rest without
+        files["POINTS"] = write_pcd(tmp_path / "s.pcd", xyz, {"intensity": inten})
+        files["element vertex"] = write_ply(tmp_path / "s.ply", xyz, {"intensity": inten})
     rec = np.column_stack([xyz, inten, ring.astype(np.float32)]).astype("<f4")
     rec.tofile(tmp_path / "s.pcd.bin")
     files["file size"] = tmp_path / "s.pcd.bin"
@@ -57,12 +59,13 @@ def test_every_format_honours_a_lowered_cap_and_reads_at_it(tmp_path, monkeypatc
     files["shape"] = tmp_path / "s.npy"
     np.savez(tmp_path / "s.npz", xyz=xyz, intensity=inten)
     files["xyz"] = tmp_path / "s.npz"
-    pa = pytest.importorskip("pyarrow")
-    import pyarrow.feather as feather
+    if importlib.util.find_spec("pyarrow") is not None:
+        import pyarrow as pa
+        import pyarrow.feather as feather
 
-    feather.write_feather(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": inten}),
-                          str(tmp_path / "s.feather"))
-    files["rows"] = tmp_path / "s.feather"
+        feather.write_feather(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": inten}),
+                              str(tmp_path / "s.feather"))
+        files["rows"] = tmp_path / "s.feather"
     monkeypatch.setenv(LIO.MAX_POINTS_ENV, "299")
     for field, path in files.items():
         _refused(path, field, 300, 299)
