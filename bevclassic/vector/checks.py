@@ -42,13 +42,15 @@ def fraction_on_class(xy: np.ndarray, vmap: VectorMap, cls: str = "drivable_area
     return float(layer[rc[:, 0], rc[:, 1]].mean())
 
 
-def _load_npz(path: Path):
-    if not path.is_file():
-        raise InputError("sweep file not found", file=path)
-    z = np.load(path)
-    if "xyz" not in z:
-        raise InputError("missing array", file=path, key="xyz")
-    return z
+def _labels(path: Path, name: str, n: int) -> np.ndarray | None:
+    """Array ``name`` of the sweep archive ``path`` as n bools, or None when it is missing or has another
+    length (its size is checked from the zip directory before it is read: the point cap covers only the
+    arrays the point reader knows)."""
+    with np.load(path, allow_pickle=False) as z:
+        if name not in z.files or z.zip.getinfo(name + ".npy").file_size > 8 * n + 4096:
+            return None
+        flags = np.asarray(z[name]).reshape(-1)
+    return flags.astype(bool) if len(flags) == n else None
 
 
 def av2_ground_points(logdir: str | Path, timestamp_ns: int, *, tol_m: float = 0.3,
@@ -62,18 +64,23 @@ def av2_ground_points(logdir: str | Path, timestamp_ns: int, *, tol_m: float = 0
     how : "is_ground" or "ground-height surface".
     """
     from ..builders.av2 import read_av2_poses
+    from ..lidar.io import read_point_cloud
 
     logdir = Path(logdir)
-    z = _load_npz(logdir / "derived" / f"{timestamp_ns}.npz")
-    xyz = np.asarray(z["xyz"], float)
+    path = logdir / "derived" / f"{timestamp_ns}.npz"
+    # the one point reader: its point cap ($BEVCLASSIC_MAX_POINTS) holds before the arrays are read
+    cloud = read_point_cloud(path, "npz", min_points=1)
+    xyz = cloud.xyz.astype(float)
     poses = read_av2_poses(logdir)
     if int(timestamp_ns) not in poses:
         raise InputError(f"no ego pose at {timestamp_ns}", file=logdir / "city_SE3_egovehicle.feather")
     T = poses[int(timestamp_ns)]
     city = xyz @ T[:3, :3].T + T[:3, 3]
     near = np.linalg.norm(xyz[:, :2], axis=1) <= max_range_m
-    if use_labels and "is_ground" in z:
-        ground, how = np.asarray(z["is_ground"], bool), "is_ground"
+    # the labels line up with the points only when the reader dropped no (NaN) row
+    labels = _labels(path, "is_ground", len(xyz)) if use_labels and cloud.n_dropped == 0 else None
+    if labels is not None:
+        ground, how = labels, "is_ground"
     else:
         ground, how = _near_ground_surface(logdir, city, tol_m), "ground-height surface"
     return city[ground & near, :2], T, how
@@ -117,7 +124,14 @@ def nuscenes_ground_points(sample_dir: str | Path, *, tol_m: float = 0.1,
         nfeat = int(cp["lidar"].get("num_pts_feats", 5))
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(f"missing key {e}", file=cp_path) from None
-    pts = np.fromfile(sample_dir / fname, np.float32).reshape(-1, nfeat)[:, :3].astype(float)
+    fmt = {5: "nuscenes_bin", 4: "kitti_bin"}.get(nfeat)
+    if fmt is None:
+        raise InputError(f"num_pts_feats {nfeat}: a lidar .bin record holds 5 (nuScenes) or 4 (KITTI) floats",
+                         file=cp_path, key="lidar.num_pts_feats")
+    from ..lidar.io import read_point_cloud
+
+    # the one point reader: its point cap ($BEVCLASSIC_MAX_POINTS) and record checks hold before the file is read
+    pts = read_point_cloud(sample_dir / fname, fmt, min_points=1).xyz.astype(float)
     ego = pts @ L[:3, :3].T + L[:3, 3]
     keep = (np.abs(ego[:, 2]) < tol_m) & (np.linalg.norm(ego[:, :2], axis=1) <= max_range_m)
     world = ego[keep] @ E[:3, :3].T + E[:3, 3]

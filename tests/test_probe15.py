@@ -1,0 +1,78 @@
+"""Session 15's probe (eval/results/probe15_notes.md): each test is one defect a demanding user
+met, asserting what they now see (the message naming the file / line / key, or the right files)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bevclassic.errors import InputError
+
+
+# --- the map checks read sweeps through the one point reader (its cap, its record checks) ---------
+def _nuscenes_sample(tmp_path, points: np.ndarray, nfeat=5):
+    d = tmp_path / "sample"
+    d.mkdir(parents=True)
+    points.astype("<f4").tofile(d / "LIDAR_TOP.pcd.bin")
+    eye = np.eye(4).tolist()
+    (d / "calib_pose.json").write_text(json.dumps({"ego2global": eye, "lidar": {
+        "file": "LIDAR_TOP.pcd.bin", "num_pts_feats": nfeat, "lidar2ego": eye}}))
+    return d
+
+
+def _sweep(n, rng):
+    pts = np.zeros((n, 5))
+    pts[:, :2] = rng.uniform(-20, 20, (n, 2))
+    pts[:, 3] = rng.uniform(0, 255, n)
+    pts[:, 4] = rng.integers(0, 32, n)
+    return pts
+
+
+def test_nuscenes_ground_points_keeps_the_point_cap_and_names_a_bad_file(tmp_path):
+    from bevclassic.lidar import io as LIO
+    from bevclassic.vector.checks import nuscenes_ground_points
+
+    rng = np.random.default_rng(0)
+    d = _nuscenes_sample(tmp_path, _sweep(300, rng))
+    xy, E = nuscenes_ground_points(d)
+    assert xy.shape == (300, 2) and np.allclose(E, np.eye(4))  # z = 0: every point on the ground
+    LIO.set_max_points(100)
+    try:
+        with pytest.raises(InputError) as e:
+            nuscenes_ground_points(d)
+        assert "above the limit of 100 points" in str(e.value) and "LIDAR_TOP.pcd.bin" in str(e.value)
+    finally:
+        LIO.set_max_points(None)
+    # a file that is not whole records: named, not a numpy reshape traceback
+    with open(d / "LIDAR_TOP.pcd.bin", "ab") as f:
+        f.write(b"\0\0\0\0")
+    with pytest.raises(InputError, match="not a multiple of the nuscenes_bin record size"):
+        nuscenes_ground_points(d)
+    (d / "LIDAR_TOP.pcd.bin").unlink()
+    with pytest.raises(InputError, match="lidar file not found"):
+        nuscenes_ground_points(d)
+    d2 = _nuscenes_sample(tmp_path / "b", _sweep(300, rng), nfeat=3)
+    with pytest.raises(InputError, match="num_pts_feats 3"):
+        nuscenes_ground_points(d2)
+
+
+def test_av2_ground_points_keeps_the_point_cap(tmp_path, monkeypatch):
+    from bevclassic.lidar import io as LIO
+    from bevclassic.vector import checks
+
+    log = tmp_path / "log"
+    (log / "derived").mkdir(parents=True)
+    rng = np.random.default_rng(1)
+    xyz = np.c_[rng.uniform(-20, 20, (300, 2)), np.zeros(300)].astype(np.float32)
+    ground = np.arange(300) % 2 == 0
+    np.savez(log / "derived" / "7.npz", xyz=xyz, intensity=np.full(300, 9, np.float32), is_ground=ground)
+    monkeypatch.setattr("bevclassic.builders.av2.read_av2_poses", lambda logdir: {7: np.eye(4)})
+    xy, T, how = checks.av2_ground_points(log, 7)
+    assert how == "is_ground" and len(xy) == 150 and np.allclose(xy, xyz[ground, :2], atol=1e-5)
+    LIO.set_max_points(100)
+    try:
+        with pytest.raises(InputError, match="above the limit of 100 points"):
+            checks.av2_ground_points(log, 7)
+    finally:
+        LIO.set_max_points(None)
