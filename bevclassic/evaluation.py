@@ -395,6 +395,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
+    check_limits()  # a bad limit in the environment: one error here, not every sample's
     out = Path(out)
     ds = Dataset(dataset_dir, allow_outside=allow_outside_paths)
     samples = ds.samples[:limit] if limit is not None else list(ds.samples)
@@ -505,6 +506,19 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
              f"localized with fewer (at most {max(fewer)}): their history is shorter")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
                    segmenters=segmenters, notes=tuple(notes), errors=len(errors), samples=len(samples))
+
+
+def check_limits() -> None:
+    """Raise :class:`InputError` naming the variable when ``$BEVCLASSIC_INDEX_CACHE_MAX_GB``,
+    ``$BEVCLASSIC_MAX_POINTS`` or ``$BEVCLASSIC_MAX_RASTER_MB`` holds no valid limit. They are read
+    inside each sample's work, where a bad value became every sample's error row (a run of misses)."""
+    from .lidar.io import max_points
+    from .mapindex import cache_max_bytes
+    from .raster import max_raster_mb
+
+    cache_max_bytes()
+    max_points()
+    max_raster_mb()
 
 
 def _unusable_index_cache(ds: Dataset) -> str:

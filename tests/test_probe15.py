@@ -76,3 +76,32 @@ def test_av2_ground_points_keeps_the_point_cap(tmp_path, monkeypatch):
             checks.av2_ground_points(log, 7)
     finally:
         LIO.set_max_points(None)
+
+
+# --- a bad limit in the environment: one error before the samples, in the library as in the CLI ---
+@pytest.fixture(scope="module")
+def town3(tmp_path_factory):
+    from bevclassic.cli import main
+
+    root = tmp_path_factory.mktemp("town3") / "d3"
+    assert main(["synth", "--out", str(root), "--samples", "3", "--town-size", "800", "--seed", "34", "-q"]) == 0
+    return root
+
+
+@pytest.mark.parametrize("var", ["BEVCLASSIC_INDEX_CACHE_MAX_GB", "BEVCLASSIC_MAX_POINTS",
+                                 "BEVCLASSIC_MAX_RASTER_MB"])
+def test_library_evaluate_says_a_bad_limit_once_before_the_samples(tmp_path, town3, monkeypatch, var):
+    """bc.evaluate ran every sample into the error row "InputError: key 'BEVCLASSIC_INDEX_CACHE_MAX_GB' ..."
+    (the CLI alone checked the variables up front)."""
+    import bevclassic as bc
+    from bevclassic.cli import main
+
+    monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv(var, "-3")
+    with pytest.raises(InputError) as e:
+        bc.evaluate(town3, tmp_path / "run", plots=False)
+    assert f"key '{var}'" in str(e.value) and "'-3'" in str(e.value)
+    assert not (tmp_path / "run").exists()
+    # the CLI says it through the same check: a usage error (exit 2), no run folder
+    assert main(["eval", str(town3), "--out", str(tmp_path / "run"), "-q", "--no-plots"]) == 2
+    assert not (tmp_path / "run").exists()

@@ -101,12 +101,10 @@ def run(args) -> int:
     except ConfigError as e:
         print(f"bevclassic eval: error: {e}", file=sys.stderr)
         return 2
-    try:  # a bad limit in the environment: said once here, not as every sample's error
-        from ..lidar.io import max_points
-        from ..mapindex import cache_max_bytes
+    try:  # a bad limit in the environment is a usage error (exit 2), said before any work
+        from ..evaluation import check_limits
 
-        cache_max_bytes()
-        max_points()
+        check_limits()
     except InputError as e:
         print(f"bevclassic eval: error: {e}", file=sys.stderr)
         return 2
