@@ -105,3 +105,18 @@ def test_library_evaluate_says_a_bad_limit_once_before_the_samples(tmp_path, tow
     # the CLI says it through the same check: a usage error (exit 2), no run folder
     assert main(["eval", str(town3), "--out", str(tmp_path / "run"), "-q", "--no-plots"]) == 2
     assert not (tmp_path / "run").exists()
+
+
+# --- index --prune names a folder that is not there ----------------------------------------------
+def test_prune_refuses_an_out_that_is_not_a_folder_and_says_when_no_cache_exists(tmp_path, town3, monkeypatch,
+                                                                                   capsys):
+    from bevclassic.cli import main
+
+    monkeypatch.delenv("BEVCLASSIC_INDEX_CACHE", raising=False)
+    for out, what in ((tmp_path / "typo", "does not exist"), (town3 / "town.png", "is a file")):
+        assert main(["index", str(town3), "--prune", "--out", str(out)]) == 2
+        assert f"--prune --out {out} {what}" in capsys.readouterr().err
+    assert not (tmp_path / "typo").exists()
+    monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(tmp_path / "nocache"))
+    assert main(["index", str(town3), "--prune"]) == 0
+    assert "0 index file(s)" in (out := capsys.readouterr().out) and "no such folder: nothing cached yet" in out

@@ -130,6 +130,11 @@ def _prune(args) -> int:
     else:
         print(f"bevclassic index: error: --prune needs a dataset or a cache folder, got {target}", file=sys.stderr)
         return 2
+    if args.out and not folder.is_dir():  # a typo listed "0 index file(s)" as if the cache were empty
+        what = "is a file" if folder.exists() else "does not exist"
+        print(f"bevclassic index: error: --prune --out {folder} {what}; it names the cache folder to prune",
+              file=sys.stderr)
+        return 2
     cap = MI.cache_max_bytes()
     for gone in MI.prune_cache(folder, max_bytes=cap):
         print(f"removed {gone.name}")
@@ -137,7 +142,8 @@ def _prune(args) -> int:
     for path, size, mtime in reversed(entries):  # most recently used first
         print(f"{size / 1e6:10.1f} MB  {time.strftime('%Y-%m-%d %H:%M', time.localtime(mtime))}  {path.name}")
     total = sum(size for _, size, _ in entries)
-    print(f"{len(entries)} index file(s), {total / 1e9:.2f} GB (cap {cap / 1e9:g} GB)  {folder}")
+    there = "" if folder.is_dir() else " (no such folder: nothing cached yet)"
+    print(f"{len(entries)} index file(s), {total / 1e9:.2f} GB (cap {cap / 1e9:g} GB)  {folder}{there}")
     return 0
 
 
