@@ -391,7 +391,7 @@ class Dataset:
             raise DatasetError("must be a JSON object", file=path)
         if d.get("format") != FORMAT_NAME:
             raise DatasetError(f"must be {FORMAT_NAME!r}, got {d.get('format')!r}", file=path, key="format")
-        if d.get("version") != FORMAT_VERSION:
+        if isinstance(d.get("version"), bool) or d.get("version") != FORMAT_VERSION:  # true == 1 in Python
             raise DatasetError(f"unsupported format version {d.get('version')!r} (this reader knows "
                                f"version {FORMAT_VERSION})", file=path, key="version")
         classes = d.get("classes")
@@ -399,6 +399,11 @@ class Dataset:
                 or not all(isinstance(c, str) and c for c in classes) or len(set(classes)) != len(classes)):
             raise DatasetError(f"must be a list of 1-8 distinct class names, got {classes!r}", file=path,
                                key="classes")
+        if "grid_cells" not in d and d.get("cell_m") is None:
+            # a default would score top-1x1 / top-3x3 on a grid the dataset's author never chose
+            raise DatasetError("missing required key (or cell_m, cells of a fixed edge in metres): the search "
+                               "window is cut into grid_cells x grid_cells cells (the paper: 10)", file=path,
+                               key="grid_cells")
         cells = d.get("grid_cells", 10)
         if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
             raise DatasetError(f"must be a positive integer, got {cells!r}", file=path, key="grid_cells")

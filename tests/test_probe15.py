@@ -120,3 +120,34 @@ def test_prune_refuses_an_out_that_is_not_a_folder_and_says_when_no_cache_exists
     monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(tmp_path / "nocache"))
     assert main(["index", str(town3), "--prune"]) == 0
     assert "0 index file(s)" in (out := capsys.readouterr().out) and "no such folder: nothing cached yet" in out
+
+
+# --- dataset.json: grid_cells is required (unless cell_m), version is the number 1 ----------------
+def _header_only(tmp_path, **header):
+    from test_dataset import _hand_made
+
+    root = tmp_path / "hm"
+    _hand_made(root)
+    d = json.loads((root / "dataset.json").read_text())
+    for k, v in header.items():
+        if v is None:
+            d.pop(k)
+        else:
+            d[k] = v
+    (root / "dataset.json").write_text(json.dumps(d))
+    return root
+
+
+def test_a_header_without_grid_cells_or_cell_m_is_an_error_not_a_10x10_grid(tmp_path):
+    """A third-party header that left out grid_cells was scored on a 10 x 10 grid its author never chose."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.errors import DatasetError
+
+    with pytest.raises(DatasetError) as e:
+        Dataset(_header_only(tmp_path, grid_cells=None))
+    assert "key 'grid_cells'" in str(e.value) and "missing required key" in str(e.value)
+    assert "dataset.json" in str(e.value)
+    ds = Dataset(_header_only(tmp_path / "c", grid_cells=None, cell_m=50))  # cell_m in its place: read
+    assert ds.header.cell_m == 50
+    with pytest.raises(DatasetError, match="key 'version'.*unsupported format version True"):
+        Dataset(_header_only(tmp_path / "v", version=True))
