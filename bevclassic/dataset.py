@@ -74,6 +74,12 @@ def _matrix(v, n, *, file, line, key) -> np.ndarray:
     if m.shape != (n, n) or not np.all(np.isfinite(m)):
         raise DatasetError(f"must be a finite {n}x{n} matrix, got shape {m.shape}", file=file,
                            line=line, key=key)
+    from .geometry import intrinsics_problem, rigid_transform_problem
+
+    # the format's 4x4 matrices map a sensor frame into the ego frame, its 3x3 ones are intrinsics
+    problem = rigid_transform_problem(m) if n == 4 else intrinsics_problem(m)
+    if problem:
+        raise DatasetError(problem, file=file, line=line, key=key)
     return m
 
 

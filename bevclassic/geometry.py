@@ -29,10 +29,41 @@ from .errors import InputError
 __all__ = [
     "Pose2D", "MapFrame", "EgoFrame", "wrap_angle", "angle_diff", "warp_layers",
     "pixel_transform", "CV_FROM_CONTINUOUS", "grid_steps", "SNAP_EPS", "rotated_stack",
+    "rigid_transform_problem", "intrinsics_problem",
 ]
 
 # continuous (corner) pixel coordinates -> OpenCV (centre) pixel coordinates
 CV_FROM_CONTINUOUS = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+
+
+def rigid_transform_problem(T) -> str | None:
+    """Why ``T`` is not a 4x4 rigid transform (rotation and translation, last row [0, 0, 0, 1]), or
+    None. A matrix written transposed (column-major) keeps a rotation in its 3x3 block but carries
+    the translation in the last row, where applying it to points drops it without a word."""
+    T = np.asarray(T, float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return f"must be a finite 4x4 matrix, got shape {T.shape}"
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=1e-6):
+        return (f"last row is {[round(float(v), 6) for v in T[3]]}, not [0, 0, 0, 1]: a transposed matrix? "
+                f"The translation goes in the last column")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+        return "its 3x3 block is not a rotation (orthonormal, determinant +1): sensor -> ego is a rigid transform"
+    return None
+
+
+def intrinsics_problem(K) -> str | None:
+    """Why ``K`` is not a pinhole intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], or None
+    (written transposed, cx and cy land in the last row, which projecting ignores)."""
+    K = np.asarray(K, float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        return f"must be a finite 3x3 matrix, got shape {K.shape}"
+    if not np.allclose(K[2], (0.0, 0.0, 1.0), atol=1e-9) or K[1, 0] != 0:
+        return (f"is not [[fx, s, cx], [0, fy, cy], [0, 0, 1]] (last row {[float(v) for v in K[2]]}): "
+                f"a transposed matrix?")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        return "focal lengths K[0][0] and K[1][1] must be positive"
+    return None
 
 
 def wrap_angle(a):

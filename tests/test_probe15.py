@@ -151,3 +151,59 @@ def test_a_header_without_grid_cells_or_cell_m_is_an_error_not_a_10x10_grid(tmp_
     assert ds.header.cell_m == 50
     with pytest.raises(DatasetError, match="key 'version'.*unsupported format version True"):
         Dataset(_header_only(tmp_path / "v", version=True))
+
+
+# --- a transposed sensor matrix is refused, not half applied ------------------------------------
+T_EGO_LIDAR = [[1, 0, 0, 0.9], [0, 1, 0, 0], [0, 0, 1, 1.8], [0, 0, 0, 1]]  # the format document's example
+K_FRONT = [[1266, 0, 816], [0, 1266, 491], [0, 0, 1]]
+
+
+def _sensor_dataset(tmp_path, T, K=K_FRONT):
+    from test_dataset import _hand_made
+
+    root = tmp_path / "sens"
+    (root / "sensors").mkdir(parents=True)
+    np.zeros((100, 4), "<f4").tofile(root / "sensors" / "s0.bin")
+    (root / "sensors" / "s0.jpg").write_bytes(b"")
+    line = {"id": "s0", "map": "maps/town.png", "pose": {"x": 1100.0, "y": 2100.0, "yaw": 0.0},
+            "sensors": {"lidar": "sensors/s0.bin", "lidar_format": "kitti_bin", "T_ego_lidar": T,
+                        "cameras": [{"name": "CAM_FRONT", "image": "sensors/s0.jpg", "K": K,
+                                     "T_ego_cam": np.eye(4).tolist()}]}}
+    return _hand_made(root, sample_lines=[line])
+
+
+def test_a_transposed_T_ego_lidar_or_K_is_an_error_naming_line_and_key(tmp_path):
+    """Column-major 4x4s put the 0.9 m / 1.8 m mounting offset in the last row, which applying the matrix
+    to points ignores: the sweep sat 1.8 m too low, silently (a transposed K likewise lost cx, cy)."""
+    from bevclassic.dataset import validate_dataset
+
+    T_t = np.array(T_EGO_LIDAR).T.tolist()
+    _, errors, _ = validate_dataset(_sensor_dataset(tmp_path / "a", T_t))
+    assert len(errors) == 1, errors
+    msg = str(errors[0])
+    assert "samples.jsonl:1" in msg and "key 'sensors.T_ego_lidar'" in msg
+    assert "last row is [0.9, 0.0, 1.8, 1.0], not [0, 0, 0, 1]: a transposed matrix?" in msg
+    _, errors, _ = validate_dataset(_sensor_dataset(tmp_path / "b", T_EGO_LIDAR, K=np.array(K_FRONT).T.tolist()))
+    assert len(errors) == 1 and "key 'sensors.cameras[0].K'" in str(errors[0]) and "transposed" in str(errors[0])
+    _, errors, _ = validate_dataset(_sensor_dataset(tmp_path / "c", T_EGO_LIDAR))  # the document's example
+    assert errors == []
+
+
+def test_bev_and_the_point_reader_refuse_a_transposed_T(tmp_path, capsys):
+    from bevclassic.camera.rig import Camera
+    from bevclassic.cli import main
+    from bevclassic.lidar.io import read_point_cloud
+
+    rng = np.random.default_rng(2)
+    pts = np.c_[rng.uniform(-20, 20, (500, 2)), np.full(500, -1.8), rng.uniform(0, 1, 500)].astype("<f4")
+    pts.tofile(tmp_path / "c.bin")
+    T_t = np.array(T_EGO_LIDAR, float).T
+    assert read_point_cloud(tmp_path / "c.bin", T=np.array(T_EGO_LIDAR, float)).xyz[:, 2] == pytest.approx(0, abs=1e-5)
+    with pytest.raises(InputError, match="T_ego_lidar last row is .*transposed"):
+        read_point_cloud(tmp_path / "c.bin", T=T_t)
+    assert main(["bev", str(tmp_path / "c.bin"), "--out", str(tmp_path / "b"), "-q",
+                 "--T", json.dumps(T_t.tolist())]) != 0
+    assert "transposed matrix" in capsys.readouterr().err
+    assert not (tmp_path / "b" / "bev.png").exists()
+    with pytest.raises(ValueError, match="T_ego_cam last row"):
+        Camera("CAM_FRONT", np.array(K_FRONT, float), T_t, (1600, 900))

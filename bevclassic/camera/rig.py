@@ -50,13 +50,14 @@ class Camera:
     def __post_init__(self):
         K = np.asarray(self.K, float)
         T = np.asarray(self.T_ego_cam, float)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"camera {self.name}: K must be a finite 3x3 with positive focal lengths")
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"camera {self.name}: T_ego_cam must be a finite 4x4 matrix")
-        R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
-            raise ValueError(f"camera {self.name}: T_ego_cam rotation is not a rotation matrix")
+        from ..geometry import intrinsics_problem, rigid_transform_problem
+
+        problem = intrinsics_problem(K)
+        if problem:
+            raise ValueError(f"camera {self.name}: K {problem}")
+        problem = rigid_transform_problem(T)
+        if problem:
+            raise ValueError(f"camera {self.name}: T_ego_cam {problem}")
         w, h = (int(v) for v in self.size)
         if w <= 0 or h <= 0:
             raise ValueError(f"camera {self.name}: image size must be positive, got {self.size}")

@@ -246,10 +246,12 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
         raise InputError(f"cannot read as {fmt}: {exc}", file=path) from exc
     cloud = _clean(path, xyz, inten, ring, min_points)
     if T is not None:
+        from ..geometry import rigid_transform_problem
+
+        problem = rigid_transform_problem(T)
+        if problem:
+            raise InputError(f"T_ego_lidar {problem}", file=path, key="T_ego_lidar")
         T = np.asarray(T, float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise InputError(f"T_ego_lidar must be a finite 4x4 matrix, got shape {T.shape}",
-                             file=path, key="T_ego_lidar")
         cloud = cloud.transformed(T)
     return cloud
 

@@ -32,8 +32,11 @@ def _matrix(value, key: str, file) -> np.ndarray:
         m = np.asarray(value, float)
     except (TypeError, ValueError):
         raise InputError(f"must be a 4x4 matrix of numbers, got {value!r}", file=file, key=key) from None
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise InputError(f"must be a finite 4x4 matrix, got shape {m.shape}", file=file, key=key)
+    from ..geometry import rigid_transform_problem
+
+    problem = rigid_transform_problem(m)
+    if problem:
+        raise InputError(problem, file=file, key=key)
     return m
 
 
