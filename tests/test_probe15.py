@@ -207,3 +207,19 @@ def test_bev_and_the_point_reader_refuse_a_transposed_T(tmp_path, capsys):
     assert not (tmp_path / "b" / "bev.png").exists()
     with pytest.raises(ValueError, match="T_ego_cam last row"):
         Camera("CAM_FRONT", np.array(K_FRONT, float), T_t, (1600, 900))
+
+
+# --- a file read as the wrong NumPy format is said so, not "pickled data ... load it unsafely" ----
+@pytest.mark.parametrize("fmt", ["npy", "npz"])
+def test_a_non_numpy_file_read_as_npy_or_npz_says_wrong_format_not_pickle(tmp_path, fmt):
+    from bevclassic.lidar.io import read_point_cloud
+
+    path = tmp_path / "sweep.bin"
+    np.zeros((100, 4), "<f4").tofile(path)
+    with pytest.raises(InputError) as e:
+        read_point_cloud(path, fmt)
+    msg = str(e.value)
+    assert "pickle" not in msg and "unsafely" not in msg
+    assert "wrong --format / lidar_format?" in msg and "key 'lidar_format'" in msg and "sweep.bin" in msg
+    np.save(tmp_path / "ok.npy", np.zeros((100, 3), np.float32) + [1, 2, 3])  # a real .npy still reads
+    assert read_point_cloud(tmp_path / "ok.npy").xyz[0].tolist() == [1, 2, 3]

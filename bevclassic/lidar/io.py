@@ -346,7 +346,22 @@ def _check_array(shape: tuple, path, field: str) -> None:
     _check_points(n, path, field, values=int(np.prod(shape, dtype=object)))
 
 
+#: first bytes of an .npy file and of a zip archive (.npz): np.load takes anything else for a pickle
+#: and says "contains pickled (object) data ... load it unsafely", the wrong advice for a wrong --format
+_NPY_MAGIC, _ZIP_MAGIC = b"\x93NUMPY", (b"PK\x03\x04", b"PK\x05\x06")
+
+
+def _check_magic(path: Path, fmt: str) -> None:
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if head[:4] in _ZIP_MAGIC or fmt == "npy" and head == _NPY_MAGIC:  # a zip as .npy: said by _read_npy
+        return
+    what = "NumPy .npy file (no \\x93NUMPY header)" if fmt == "npy" else ".npz archive (not a zip file)"
+    raise InputError(f"not a {what}: wrong --format / lidar_format?", file=path, key="lidar_format")
+
+
 def _read_npy(path: Path, fmt: str):
+    _check_magic(path, fmt)
     # mmap: the header's shape is checked before the data is read (then read from the map)
     arr = np.load(path, mmap_mode="r", allow_pickle=False)
     if not isinstance(arr, np.ndarray):  # np.load opens a zip whatever its name
@@ -365,6 +380,7 @@ def _npz_shape(z, name: str) -> tuple:
 
 
 def _read_npz(path: Path, fmt: str):
+    _check_magic(path, fmt)
     with np.load(path, allow_pickle=False) as z:
         keys = set(z.files)
         for name in ("xyz", "intensity", "laser_number", "ring", "points"):
