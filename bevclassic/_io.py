@@ -3,6 +3,7 @@ output-path checks for the commands, and the lock that keeps one writer per fold
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import sys
@@ -13,8 +14,23 @@ from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
-__all__ = ["load_json", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
+__all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
            "FolderLock", "FolderLockedError", "LOCK_FILE"]
+
+
+def _json_int(text: str) -> int | float:
+    v = int(text)
+    try:
+        float(v)
+    except OverflowError:  # past float range: the finite-number checks then name the key
+        return -math.inf if v < 0 else math.inf
+    return v
+
+
+def json_loads(text: str) -> Any:
+    """``json.loads`` of a user's file: an integer literal past float range (``1000...0``, 400
+    digits) reads as +-inf, where math.isfinite on it raised OverflowError, a traceback."""
+    return json.loads(text, parse_int=_json_int)
 
 
 def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError) -> Any:
@@ -26,7 +42,7 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
         raise error(f"{what} not found", file=path)
     try:
         # utf-8-sig: a byte-order mark (some Windows editors write one) is not an error
-        return json.loads(path.read_text(encoding="utf-8-sig"))
+        return json_loads(path.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as e:
         raise error(f"malformed JSON ({e.msg} at line {e.lineno} column {e.colno})",
                     file=path, line=e.lineno) from None

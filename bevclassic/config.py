@@ -20,6 +20,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Iterator, Mapping
 
+from ._io import json_loads
 from .errors import ConfigError
 
 __all__ = ["from_mapping", "to_mapping", "parse_overrides", "apply_overrides", "fields_of", "Range",
@@ -277,7 +278,7 @@ def load_config_json(path) -> Any:
 
     path = Path(path)
     try:  # utf-8-sig: a byte-order mark is not an error (as in the dataset's own JSON files)
-        return json.loads(path.read_text(encoding="utf-8-sig"))
+        return json_loads(path.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
     except UnicodeDecodeError as e:
@@ -288,7 +289,7 @@ def load_config_json(path) -> Any:
 
 def _parse_value(text: str, key: str) -> Any:
     try:
-        return json.loads(text)
+        return json_loads(text)
     except json.JSONDecodeError:
         return text
     except RecursionError:

@@ -26,7 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import listing, load_json
+from ._io import json_loads, listing, load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
@@ -107,7 +107,7 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
             if not text.strip():
                 continue
             try:
-                yield i, json.loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
+                yield i, json_loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
             except json.JSONDecodeError as e:
                 raise DatasetError(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
             except RecursionError:

@@ -223,3 +223,39 @@ def test_a_non_numpy_file_read_as_npy_or_npz_says_wrong_format_not_pickle(tmp_pa
     assert "wrong --format / lidar_format?" in msg and "key 'lidar_format'" in msg and "sweep.bin" in msg
     np.save(tmp_path / "ok.npy", np.zeros((100, 3), np.float32) + [1, 2, 3])  # a real .npy still reads
     assert read_point_cloud(tmp_path / "ok.npy").xyz[0].tolist() == [1, 2, 3]
+
+
+# --- a 400-digit JSON integer is a number out of range, not an OverflowError traceback -----------
+HUGE = "1" + "0" * 400
+
+
+def test_a_json_integer_past_float_range_names_file_line_and_key(tmp_path, capsys):
+    from bevclassic.cli import main
+    from bevclassic.dataset import read_predictions, validate_dataset
+    from bevclassic.errors import ConfigError
+    from test_dataset import _hand_made
+
+    root = _hand_made(tmp_path / "ds")
+    lines = (root / "samples.jsonl").read_text().splitlines()
+    lines[1] = lines[1].replace('"x": 1150.0', f'"x": {HUGE}')
+    (root / "samples.jsonl").write_text("\n".join(lines) + "\n")
+    _, errors, _ = validate_dataset(root)
+    assert [str(e).split(str(root))[-1] for e in errors] == [
+        "/samples.jsonl:2, key 'pose.x': must be a finite number, got inf"]
+    lines[1] = lines[1].replace(f'"x": {HUGE}', '"x": 1150.0')
+    (root / "samples.jsonl").write_text("\n".join(lines) + "\n")
+    side = root / "maps" / "town.json"
+    side.write_text(side.read_text().replace("2200]", f"{HUGE}]"))
+    _, errors, _ = validate_dataset(root)
+    assert any("town.json" in str(e) and "bounds" in str(e) for e in errors), errors
+    pred = tmp_path / "predictions.jsonl"
+    pred.write_text('{"id": "s0", "cell": [5, 5], "pose": {"x": 1, "y": 2, "yaw": 0}, "ok": true, '
+                    f'"score": 1, "time_s": 0.1, "p_2m": {HUGE}}}\n')
+    with pytest.raises(InputError, match=r"predictions.jsonl:1, key 'p_2m': must be a number in \[0, 1\], got inf"):
+        read_predictions(pred)
+    with pytest.raises(ConfigError, match="frames"):
+        from bevclassic.presets import resolve
+        from bevclassic.config import parse_overrides
+        from bevclassic.localizer import Localizer
+
+        Localizer(resolve(None, parse_overrides([f"frames={HUGE}"]))[1])
