@@ -131,5 +131,10 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     grid = SearchGrid(tuple(float(v) for v in (window if window is not None else m.bounds)), grid_cells)
     if not m.frame.contains(grid.window):
         raise ValueError(f"window {grid.window} is not inside the map bounds {m.bounds}")
+    # as the dataset reader's check: finer cells mean nothing, and the per-cell score arrays grow without
+    # bound (grid_cells=100000 asked numpy for 74.5 GiB)
+    if min(grid.cell_size) < m.frame.resolution * (1 - 1e-9):
+        raise ValueError(f"grid_cells {grid_cells} cuts the window {grid.window} into cells of "
+                         f"{min(grid.cell_size):g} m, finer than the map's {m.frame.resolution:g} m pixels")
     win = m.crop(grid.window)
     return localizer.localize(SensorInput(sensors={}, context={}, query=q), win, grid)

@@ -122,6 +122,9 @@ def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -
     else:
         base = preset(name_or_file)
         label = name_or_file
+    if overrides is not None and not isinstance(overrides, Mapping):  # a list of "k=v" strings, the CLI's form
+        raise ConfigError(f"overrides must be a mapping of dotted keys to values (e.g. {{'frames': 2}}), got "
+                          f"{type(overrides).__name__} {overrides!r:.60}")
     merged = apply_overrides(base, overrides or {})
     cfg = LocalizerConfig.from_mapping(merged)
     return label, cfg.to_mapping()

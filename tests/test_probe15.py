@@ -259,3 +259,22 @@ def test_a_json_integer_past_float_range_names_file_line_and_key(tmp_path, capsy
         from bevclassic.localizer import Localizer
 
         Localizer(resolve(None, parse_overrides([f"frames={HUGE}"]))[1])
+
+
+# --- bc.localize: grid_cells finer than the map's pixels, overrides not a mapping -----------------
+def test_api_localize_refuses_cells_finer_than_pixels_and_overrides_that_are_no_mapping(town3):
+    import bevclassic as bc
+    from bevclassic.dataset import Dataset
+    from bevclassic.errors import ConfigError
+
+    ds = Dataset(town3)
+    s = ds.samples[0]
+    m, q = ds.load_map(s.map), ds.load_query(s)
+    r = bc.localize(q, m, window=s.window, grid_cells=10)
+    assert r.ok and np.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) < 2
+    with pytest.raises(ValueError, match="grid_cells 100000 cuts the window .* into cells of 0.005 m, finer than "
+                                         "the map's 0.5 m pixels"):
+        bc.localize(q, m, window=s.window, grid_cells=100000)  # was: MemoryError, 74.5 GiB
+    assert bc.localize(q, m, window=s.window, grid_cells=1000).cell is not None  # 0.5 m cells: at the limit
+    with pytest.raises(ConfigError, match="overrides must be a mapping"):
+        bc.localize(q, m, window=s.window, overrides=["frames=2"])  # was: AttributeError 'list' ... 'items'
