@@ -762,7 +762,10 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     for m, (e, n) in bad_maps.items():
         errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
     summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
-               "classes": list(ds.classes), "grid_cells": ds.header.grid_cells, "optional_fields": present,
+               "classes": list(ds.classes),
+               # a header with cell_m cuts each window into cells of that edge: no grid_cells then
+               "grid_cells": ds.header.grid_cells if ds.header.cell_m is None else None,
+               "cell_m": ds.header.cell_m, "optional_fields": present,
                "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)},
                "warnings": warnings}
     return ds, errors, summary

@@ -278,3 +278,18 @@ def test_api_localize_refuses_cells_finer_than_pixels_and_overrides_that_are_no_
     assert bc.localize(q, m, window=s.window, grid_cells=1000).cell is not None  # 0.5 m cells: at the limit
     with pytest.raises(ConfigError, match="overrides must be a mapping"):
         bc.localize(q, m, window=s.window, overrides=["frames=2"])  # was: AttributeError 'list' ... 'items'
+
+
+# --- validate's summary of a cell_m dataset ---------------------------------------------------------
+def test_validate_summary_of_a_cell_m_dataset_says_its_cells_not_10x10(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    root = _header_only(tmp_path, grid_cells=None, cell_m=50)
+    assert main(["validate", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "grid      cells of 50 m (cell_m" in out and "10 x 10" not in out
+    assert main(["validate", str(root), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] and report["cell_m"] == 50 and report["grid_cells"] is None
+    assert main(["validate", str(_header_only(tmp_path / "g"))]) == 0  # grid_cells 10: as before
+    assert "grid      10 x 10 cells" in capsys.readouterr().out

@@ -70,7 +70,10 @@ def run(args) -> int:
     print(f"samples   {n}")
     print(f"maps      {summary['maps']}")
     print(f"classes   {', '.join(summary['classes'])}")
-    print(f"grid      {summary['grid_cells']} x {summary['grid_cells']} cells")
+    if summary["cell_m"] is not None:
+        print(f"grid      cells of {summary['cell_m']:g} m (cell_m: as many rows and columns as each window holds)")
+    else:
+        print(f"grid      {summary['grid_cells']} x {summary['grid_cells']} cells")
     print("optional  " + ", ".join(f"{k} {v}/{n}" for k, v in opt.items()))
     print(f"context   night {summary['contexts']['night']}/{n}, rain {summary['contexts']['rain']}/{n}")
     return 0
