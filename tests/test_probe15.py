@@ -293,3 +293,24 @@ def test_validate_summary_of_a_cell_m_dataset_says_its_cells_not_10x10(tmp_path,
     assert report["valid"] and report["cell_m"] == 50 and report["grid_cells"] is None
     assert main(["validate", str(_header_only(tmp_path / "g"))]) == 0  # grid_cells 10: as before
     assert "grid      10 x 10 cells" in capsys.readouterr().out
+
+
+# --- bev: options that do not apply to the input are refused, not ignored --------------------------
+def test_bev_refuses_T_or_format_for_a_dataset_sample_and_id_for_a_file(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    ds = tmp_path / "ds"
+    assert main(["synth", "--out", str(ds), "--samples", "1", "--town-size", "800", "--seed", "37", "-q",
+                 "--sensors", "lidar"]) == 0
+    sid = json.loads((ds / "samples.jsonl").read_text().splitlines()[0])["id"]
+    shifted = json.dumps([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 5.0], [0, 0, 0, 1]])
+    assert main(["bev", str(ds), "--id", sid, "--out", str(tmp_path / "b"), "-q", "--T", shifted]) != 0
+    assert "--T apply to a point-cloud file" in capsys.readouterr().err  # was: the sample's T, silently
+    assert main(["bev", str(ds), "--id", sid, "--out", str(tmp_path / "b"), "-q", "--format", "kitti_bin"]) != 0
+    assert "--format apply to a point-cloud file" in capsys.readouterr().err
+    cloud = ds / json.loads((ds / "samples.jsonl").read_text().splitlines()[0])["sensors"]["lidar"]
+    assert main(["bev", str(cloud), "--id", sid, "--out", str(tmp_path / "b"), "-q"]) != 0
+    assert f"--id {sid} names a sample of a dataset folder" in capsys.readouterr().err
+    assert not (tmp_path / "b" / "bev.png").exists()
+    assert main(["bev", str(ds), "--id", sid, "--out", str(tmp_path / "b"), "-q"]) == 0
+    assert (tmp_path / "b" / "bev.png").is_file()

@@ -101,6 +101,10 @@ def _load_input(args):
 
         if not args.id:
             raise InputError("a dataset folder needs --id SAMPLE_ID", file=src)
+        given = [flag for flag, v in (("--T", args.T), ("--format", args.format)) if v]
+        if given:  # they were ignored: the sample's own T_ego_lidar / lidar_format were used without a word
+            raise InputError(f"{' and '.join(given)} apply to a point-cloud file; a dataset sample's lidar_format "
+                             f"and T_ego_lidar come from its samples.jsonl line", file=src)
         ds = Dataset(src)
         sample = ds[args.id]
         if not sample.sensors or "lidar" not in sample.sensors:
@@ -109,6 +113,9 @@ def _load_input(args):
         return SensorInput(sample.sensors, dict(sample.context), src), sample.id
     if not src.exists():
         raise InputError("no such file or dataset folder", file=src)
+    if args.id:
+        raise InputError(f"--id {args.id} names a sample of a dataset folder; {src.name} is a point-cloud file",
+                         file=src)
     sensors = {"lidar": src.name}
     if args.format:
         sensors["lidar_format"] = args.format
