@@ -273,6 +273,14 @@ def _check_sensors(s, *, file, line):
         if rec.get("lidar_format") is not None and rec["lidar_format"] not in LIDAR_FORMATS:
             raise DatasetError(f"must be one of {list(LIDAR_FORMATS)}, got {rec['lidar_format']!r}", file=file,
                                line=line, key=f"{k}.lidar_format")
+        if rec.get("lidar_format") is None:  # the reader guesses it from the file name: so does the check
+            from .lidar.io import guess_format
+
+            try:
+                guess_format(rec["lidar"])
+            except InputError:
+                raise DatasetError(f"missing, and {rec['lidar']!r} does not tell it by its name: give one of "
+                                   f"{list(LIDAR_FORMATS)}", file=file, line=line, key=f"{k}.lidar_format") from None
         if "T_ego_lidar" in rec:
             _matrix(rec["T_ego_lidar"], 4, file=file, line=line, key=f"{k}.T_ego_lidar")
         if "rel_pose" in rec:  # absent: placed by ICP; null is refused by the segmenter, so here too

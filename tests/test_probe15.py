@@ -314,3 +314,27 @@ def test_bev_refuses_T_or_format_for_a_dataset_sample_and_id_for_a_file(tmp_path
     assert not (tmp_path / "b" / "bev.png").exists()
     assert main(["bev", str(ds), "--id", sid, "--out", str(tmp_path / "b"), "-q"]) == 0
     assert (tmp_path / "b" / "bev.png").is_file()
+
+
+# --- lidar_history without lidar_format: checked as the reader will read it ---------------------
+def test_a_lidar_history_entry_whose_format_cannot_be_told_is_a_validate_error(tmp_path):
+    """validate said "valid" and eval failed every such sample ("cannot tell the lidar format ...")."""
+    from bevclassic.dataset import validate_dataset
+    from test_dataset import _hand_made
+
+    root = tmp_path / "lh"
+    (root / "sensors").mkdir(parents=True)
+    for name in ("now.bin", "earlier.dat", "earlier.bin"):
+        np.zeros((100, 4), "<f4").tofile(root / "sensors" / name)
+
+    def line(hist_file):
+        return {"id": "s0", "map": "maps/town.png", "pose": {"x": 1100.0, "y": 2100.0, "yaw": 0.0},
+                "sensors": {"lidar": "sensors/now.bin", "lidar_format": "kitti_bin",
+                            "lidar_history": [{"lidar": hist_file, "rel_pose": {"x": -5, "y": 0, "yaw": 0}}]}}
+
+    _hand_made(root, sample_lines=[line("sensors/earlier.dat")])
+    _, errors, _ = validate_dataset(root)
+    assert len(errors) == 1 and "samples.jsonl:1" in errors[0], errors
+    assert "key 'sensors.lidar_history[0].lidar_format': missing, and 'sensors/earlier.dat' does not tell it" in errors[0]
+    (root / "samples.jsonl").write_text(json.dumps(line("sensors/earlier.bin")) + "\n")  # .bin: kitti_bin
+    assert validate_dataset(root)[1] == []
