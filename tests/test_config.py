@@ -140,6 +140,6 @@ def test_plugins_lists_each_options_range(capsys):
     pyramid = next(r for r in describe("retriever") if r["name"] == "pyramid")
     assert pyramid["ranges"]["edge_sigma_m"] == "in [0, inf)" and pyramid["ranges"]["coarse_resolution"] == "in (0, inf)"
     lidar = next(r for r in describe("segmenter") if r["name"] == "lidar")
-    assert lidar["ranges"]["bev.ground.plane_iterations"] == "in [0, inf)"
+    assert lidar["ranges"]["bev.ground.plane_iterations"] == "in [1, inf)"  # 0 iterations is refused (probe15)
     assert main(["plugins"]) == 0
     assert "      min_valid_fraction = 0.02   (in [0, 1])" in capsys.readouterr().out

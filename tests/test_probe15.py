@@ -338,3 +338,42 @@ def test_a_lidar_history_entry_whose_format_cannot_be_told_is_a_validate_error(t
     assert "key 'sensors.lidar_history[0].lidar_format': missing, and 'sensors/earlier.dat' does not tell it" in errors[0]
     (root / "samples.jsonl").write_text(json.dumps(line("sensors/earlier.bin")) + "\n")  # .bin: kitti_bin
     assert validate_dataset(root)[1] == []
+
+
+# --- `bevclassic plugins` lists the ranges the options are checked against ------------------------
+@pytest.mark.parametrize("kind,name,key,listed,lowest", [
+    ("segmenter", "camera", "ipm.max_range_m", "in (0, inf)", 0.01),
+    ("segmenter", "camera", "ipm.shadow_step_m", "in (0, inf)", 0.01),
+    ("segmenter", "lidar", "bev.ground.plane_iterations", "in [1, inf)", 1),
+    ("segmenter", "lidar", "bev.ground.extent_m", "in (0, inf)", 1.0),
+    ("segmenter", "lidar", "bev.march.max_range_m", "in (0, inf)", 5.0),
+    ("aligner", "orb", "ratio", "in (0, 1]", 1.0),
+    ("aligner", "orb", "ransac_px", "in (0, inf)", 0.5),
+    ("aligner", "orb", "min_inliers", "in [3, inf)", 3),
+    ("aligner", "ecc", "iterations", "in [1, inf)", 1),
+    ("aligner", "ecc", "gauss_filter", "in [1, inf)", 1),
+])
+def test_plugins_lists_the_range_the_option_is_checked_against(capsys, kind, name, key, listed, lowest):
+    """plugins said "in [0, inf)" for these, and 0 was refused ("must be positive", ">= 3", ...); the lidar
+    ones at 0 failed later as an "empty raster" InputError instead of a range error."""
+    from bevclassic.cli import main
+    from bevclassic.errors import ConfigError
+    from bevclassic.registry import create
+
+    assert main(["plugins", "--json"]) == 0
+    stage = next(s for s in json.loads(capsys.readouterr().out)["stages"] if (s["kind"], s["name"]) == (kind, name))
+    assert stage["ranges"][key] == listed
+
+    def opts(v):
+        out = cur = {}
+        *head, last = key.split(".")
+        for p in head:
+            cur[p] = {}
+            cur = cur[p]
+        cur[last] = v
+        return out
+
+    create(kind, name, opts(lowest))  # the listed range holds it
+    lo = float(listed[4:].split(",")[0])
+    with pytest.raises(ConfigError, match="out of range|must be"):
+        create(kind, name, opts(type(lowest)(lo - 1) if isinstance(lowest, int) else lo))

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import option
 from ..geometry import CV_FROM_CONTINUOUS, Pose2D, angle_diff, pixel_transform
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
@@ -42,10 +43,10 @@ class EccAligner:
         #: options of the seeding correlation aligner
         correlation: CorrelationAligner.Config = field(default_factory=CorrelationAligner.Config)
         #: ECC iterations and convergence threshold
-        iterations: int = 60
+        iterations: int = option(60, ge=1)
         epsilon: float = 1e-5
         #: Gaussian pre-filter of ECC, pixels (odd; 1 = none)
-        gauss_filter: int = 5
+        gauss_filter: int = option(5, ge=1)
         #: reject an ECC step larger than this (the seed is kept)
         max_shift_m: float = 2.0
         max_rotation_deg: float = 2.0

@@ -33,6 +33,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..config import option
 from ..geometry import CV_FROM_CONTINUOUS
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
@@ -73,14 +74,14 @@ class FeatureConfig:
     #: keypoints kept per image and scale (ORB / SIFT ``nfeatures``; 0 = no limit for SIFT)
     n_features: int = 3000
     #: Lowe ratio test (best / second-best descriptor distance)
-    ratio: float = 0.8
+    ratio: float = option(0.8, gt=0, le=1)
     #: keep only matches that are each other's nearest neighbour
     mutual: bool = True
     #: RANSAC inlier threshold, query pixels
-    ransac_px: float = 4.0
+    ransac_px: float = option(4.0, gt=0)
     ransac_iters: int = 4000
     #: decline with fewer inliers than this
-    min_inliers: int = 6
+    min_inliers: int = option(6, ge=3)
     #: decline transforms whose axis scale differs from 1 by more than this
     max_scale_error: float = 0.15
     #: decline transforms that shear the query axes by more than this

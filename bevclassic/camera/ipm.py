@@ -22,6 +22,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from ..config import option
 from ..geometry import EgoFrame
 from .rig import Camera
 
@@ -62,7 +63,7 @@ class IPMConfig:
         few pixels) are not observed: at night only lit ground carries information.
     """
 
-    max_range_m: float = 35.0
+    max_range_m: float = option(35.0, gt=0)
     min_depth_m: float = 0.5
     min_depression_deg: float = 2.0
     border_px: float = 2.0
@@ -76,7 +77,7 @@ class IPMConfig:
     occluder_height_m: float = 2.0
     ego_box_m: tuple[float, float, float, float] = (-1.0, -1.0, 3.6, 1.0)
     ego_height_m: float = 0.9
-    shadow_step_m: float = 0.5
+    shadow_step_m: float = option(0.5, gt=0)
     occupied_dilate_px: int = 1
     min_luminance: float = 0.05
 

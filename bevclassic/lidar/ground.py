@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import option
 from ..geometry import MapFrame, grid_steps
 
 __all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "fit_surface", "cell_percentile"]
@@ -30,11 +31,11 @@ class GroundConfig:
     plane_radius_m: float = 25.0
     #: RANSAC inlier distance, metres
     plane_distance_m: float = 0.15
-    plane_iterations: int = 150
+    plane_iterations: int = option(150, ge=1)
     #: cell size of the ground height surface, metres
     cell_m: float = 2.0
     #: half-size of the square the surface covers, metres
-    extent_m: float = 75.0
+    extent_m: float = option(75.0, gt=0)
     #: points farther than this from the coarse plane never seed the surface, metres
     band_m: float = 2.5
     #: percentile of the near-plane points that estimates the ground in each cell

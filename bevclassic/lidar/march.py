@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import option
 from ..geometry import EgoFrame
 from .ground import GroundModel, smoothed
 
@@ -30,7 +31,7 @@ class MarchConfig:
     #: azimuth bins of the polar sweep (1024 = 0.35 deg)
     n_azimuth: int = 1024
     range_step_m: float = 0.5
-    max_range_m: float = 80.0
+    max_range_m: float = option(80.0, gt=0)
     #: returns closer than this to the sensor are the vehicle itself, metres
     min_range_m: float = 2.5
     #: half-width of the vehicle's lane whose returns give the starting road level, metres
