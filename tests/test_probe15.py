@@ -377,3 +377,16 @@ def test_plugins_lists_the_range_the_option_is_checked_against(capsys, kind, nam
     lo = float(listed[4:].split(",")[0])
     with pytest.raises(ConfigError, match="out of range|must be"):
         create(kind, name, opts(type(lowest)(lo - 1) if isinstance(lowest, int) else lo))
+
+
+# --- bev --camera-size is bounded -------------------------------------------------------------------
+@pytest.mark.parametrize("size", ["0", "-5", "100000", "4.5"])
+def test_bev_camera_size_outside_its_range_is_a_usage_error(tmp_path, capsys, size):
+    """0 / -5 drew 1-pixel camera panels without a word; 100000 died in OpenCV asking 30 GB."""
+    from bevclassic.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["bev", str(tmp_path / "c.bin"), "--out", str(tmp_path / "b"), "--camera-size", size])
+    assert e.value.code == 2
+    assert f"argument --camera-size: expected a whole number of pixels in [32, 2048], got '{size}'" in \
+        capsys.readouterr().err

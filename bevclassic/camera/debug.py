@@ -72,12 +72,31 @@ def camera_panels(camera: "CameraOutput", *, lidar: "BEVRaster | None" = None,
     return out
 
 
+#: camera panel sizes ``--camera-size`` accepts: below this the labels do not fit (0 or a negative size
+#: drew 1-pixel panels without a word); above it a panel of 100000 px asked OpenCV for 30 GB
+PANEL_SIZE_RANGE = (32, 2048)
+
+
+def _panel_size(text: str) -> int:
+    import argparse
+
+    lo, hi = PANEL_SIZE_RANGE
+    try:
+        n = int(text)
+    except ValueError:
+        n = None
+    if n is None or not lo <= n <= hi:
+        raise argparse.ArgumentTypeError(f"expected a whole number of pixels in [{lo}, {hi}], got {text!r}")
+    return n
+
+
 def bev_arguments(parser) -> None:
     """Options of the camera section of ``bevclassic bev``."""
     parser.add_argument("--camera-set", action="append", default=[], metavar="KEY=VALUE",
                         help="fusion/camera segmenter option, e.g. --camera-set camera.ipm.max_range_m=30 "
                              "or --camera-set night.camera.divider=3.5,-0.1 (LLR+, LLR-; repeatable)")
-    parser.add_argument("--camera-size", type=int, default=400, help="camera panel size in pixels")
+    parser.add_argument("--camera-size", type=_panel_size, default=400,
+                        help=f"camera panel size in pixels (default 400, {PANEL_SIZE_RANGE[0]} to {PANEL_SIZE_RANGE[1]})")
 
 
 def bev_panels(inputs, out, *, lidar=None, args=None) -> list[Path]:
