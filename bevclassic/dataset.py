@@ -841,9 +841,12 @@ class DatasetWriter:
     @staticmethod
     def check_target(root: str | Path, *, overwrite: bool = False) -> None:
         """Refuse a folder holding a dataset (unless ``overwrite``) and a non-empty folder holding
-        none: maps/, queries/ and the builders' pictures would land among (and over) its files."""
+        none, also with ``overwrite`` (which replaces a dataset, not someone's folder): maps/,
+        queries/ and the builders' pictures would land among (and over) its files."""
         root = Path(root)
-        if overwrite or not root.is_dir():
+        if not root.is_dir():
+            return
+        if overwrite and any((root / n).exists() for n in ("samples.jsonl", PARTIAL_SAMPLES, "dataset.json")):
             return
         if (root / "samples.jsonl").exists():
             raise FileExistsError(f"{root} already holds a dataset; replace it with --overwrite (overwrite=True)")
@@ -853,7 +856,8 @@ class DatasetWriter:
         entries = sorted(p.name for p in root.iterdir())
         if entries:
             raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "
-                                  "use a new or empty folder")
+                                  "use a new or empty folder" + (" (--overwrite replaces a dataset only)"
+                                                                 if overwrite else ""))
 
     def add_map(self, name: str, raster: MapRaster) -> str:
         """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""

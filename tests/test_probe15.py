@@ -390,3 +390,24 @@ def test_bev_camera_size_outside_its_range_is_a_usage_error(tmp_path, capsys, si
     assert e.value.code == 2
     assert f"argument --camera-size: expected a whole number of pixels in [32, 2048], got '{size}'" in \
         capsys.readouterr().err
+
+
+# --- --overwrite replaces a dataset, not someone's folder ------------------------------------------
+def test_synth_overwrite_refuses_a_folder_that_holds_no_dataset(tmp_path, capsys):
+    """`synth --out PROJECT --overwrite` wrote dataset.json, maps/town.png and town.png over a project's
+    files of those names (README: folders the command did not write are refused)."""
+    from bevclassic.cli import main
+
+    folder = tmp_path / "project"
+    (folder / "maps").mkdir(parents=True)
+    (folder / "maps" / "town.png").write_bytes(b"my own map")
+    (folder / "dataset.json").with_name("notes.txt").write_text("mine")
+    args = ["synth", "--out", str(folder), "--samples", "1", "--town-size", "800", "--seed", "38", "-q"]
+    assert main(args + ["--overwrite"]) != 0
+    assert "is not empty and holds no dataset" in capsys.readouterr().err
+    assert (folder / "maps" / "town.png").read_bytes() == b"my own map" and not (folder / "dataset.json").exists()
+    ds = tmp_path / "ds"
+    assert main(["synth", "--out", str(ds), "--samples", "1", "--town-size", "800", "--seed", "38", "-q"]) == 0
+    assert main(["synth", "--out", str(ds), "--samples", "2", "--town-size", "800", "--seed", "39", "-q",
+                 "--overwrite"]) == 0  # a dataset: replaced, as before
+    assert len((ds / "samples.jsonl").read_text().splitlines()) == 2
