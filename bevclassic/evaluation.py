@@ -385,8 +385,11 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         default_label, config = resolve(None)
         label = label or default_label
-    label = label or "custom"
+    if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
+        raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
+                          f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
+    label = label or _preset_named(cfg) or "custom"
     from .mapindex import supports_map_index
 
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
@@ -506,6 +509,20 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
              f"localized with fewer (at most {max(fewer)}): their history is shorter")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
                    segmenters=segmenters, notes=tuple(notes), errors=len(errors), samples=len(samples))
+
+
+def _preset_named(cfg: Mapping) -> str | None:
+    """The name of the built-in preset whose resolved config ``cfg`` is (bc.preset("accurate") passed
+    as the config was recorded, reported and compared as "custom"), or None."""
+    from .presets import PRESETS, resolve
+
+    for name in PRESETS:
+        try:
+            if resolve(name)[1] == cfg:
+                return name
+        except ConfigError:  # a preset whose extra is missing (learned without torch)
+            continue
+    return None
 
 
 def check_limits() -> None:

@@ -411,3 +411,25 @@ def test_synth_overwrite_refuses_a_folder_that_holds_no_dataset(tmp_path, capsys
     assert main(["synth", "--out", str(ds), "--samples", "2", "--town-size", "800", "--seed", "39", "-q",
                  "--overwrite"]) == 0  # a dataset: replaced, as before
     assert len((ds / "samples.jsonl").read_text().splitlines()) == 2
+
+
+# --- bc.evaluate with bc.preset(NAME) records the preset's name; a name string is said how to pass ---
+def test_library_evaluate_names_a_builtin_preset_given_as_its_mapping(tmp_path, town3, monkeypatch):
+    """bc.evaluate(ds, out, bc.preset("fast")) wrote "preset": "custom" into config.json and the report
+    (and eval-compare's rows), so two baselines run this way could not be told apart."""
+    import bevclassic as bc
+    from bevclassic.errors import ConfigError
+
+    monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(tmp_path / "cache"))
+    bc.evaluate(town3, tmp_path / "a", bc.preset("fast"), limit=1, plots=False)
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["preset"] == "fast"
+    assert (tmp_path / "a" / "report.md").read_text().startswith("# Evaluation: preset `fast`")
+    changed = bc.preset("fast")
+    changed["frames"] = 2
+    bc.evaluate(town3, tmp_path / "b", changed, limit=1, plots=False)
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["preset"] == "custom"
+    bc.evaluate(town3, tmp_path / "c", changed, label="fast-2f", limit=1, plots=False)
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["preset"] == "fast-2f"
+    with pytest.raises(ConfigError, match=r"a preset by name is bc.preset\('accurate'\)"):
+        bc.evaluate(town3, tmp_path / "d", "accurate")
+    assert not (tmp_path / "d").exists()
