@@ -290,6 +290,20 @@ def cache_entries(folder: str | Path) -> list[tuple[Path, int, float]]:
     return sorted(out, key=lambda e: (e[2], e[0].name))
 
 
+def _open_lock(path: Path):
+    """The lock file at ``path`` opened for appending (created if missing). Anything but a regular
+    file there raises OSError: opening a FIFO named like a lock for writing waited for a reader
+    forever (``index --prune`` hung, and so would every save that prunes)."""
+    import stat
+
+    # mode 0o666 less the umask, as open(path, "a") gave: other users of a shared cache take the lock too
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NONBLOCK", 0), 0o666)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise OSError(f"{path} is not a regular file")
+    return os.fdopen(fd, "a")
+
+
 class _try_lock:
     """The build lock of an index taken without waiting (``held``: False when another process
     holds it, i.e. builds or saves that index now; True also where ``fcntl`` is missing)."""
@@ -306,7 +320,7 @@ class _try_lock:
             self.held = True
             return self
         try:
-            self.fh = open(self.path, "a")
+            self.fh = _open_lock(self.path)
             fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
             self.held = True
         except OSError:  # BlockingIOError: in use; else the folder cannot be written
@@ -515,7 +529,7 @@ class _build_lock:
 
             self.path.parent.mkdir(parents=True, exist_ok=True)
             while True:
-                self.fh = open(self.path, "a")
+                self.fh = _open_lock(self.path)
                 fcntl.flock(self.fh, fcntl.LOCK_EX)
                 # prune_cache removes a lock file while holding it: a lock taken on a file that is
                 # no longer at this path would let a second builder lock a new one; take that one

@@ -433,3 +433,24 @@ def test_library_evaluate_names_a_builtin_preset_given_as_its_mapping(tmp_path, 
     with pytest.raises(ConfigError, match=r"a preset by name is bc.preset\('accurate'\)"):
         bc.evaluate(town3, tmp_path / "d", "accurate")
     assert not (tmp_path / "d").exists()
+
+
+# --- a FIFO named like a lock file does not hang the pruning ----------------------------------------
+@pytest.mark.skipif(not hasattr(__import__("os"), "mkfifo"), reason="no FIFOs here")
+def test_prune_is_not_stopped_by_a_fifo_or_folder_named_like_a_lock(tmp_path):
+    """Opening the FIFO for writing waited for a reader forever: `index FOLDER --prune` hung (and every
+    eval's save prunes its folder)."""
+    import os
+    import subprocess
+    import sys
+
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    os.mkfifo(folder / "a-0123456789abcdef0123.npz.lock")
+    (folder / "b-0123456789abcdef0123.npz.lock").mkdir()
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    r = subprocess.run([sys.executable, "-m", "bevclassic", "index", str(folder), "--prune"], capture_output=True,
+                       text=True, timeout=60, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "0 index file(s)" in r.stdout
+    assert (folder / "a-0123456789abcdef0123.npz.lock").exists()  # not ours to remove: left alone
