@@ -454,3 +454,35 @@ def test_prune_is_not_stopped_by_a_fifo_or_folder_named_like_a_lock(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "0 index file(s)" in r.stdout
     assert (folder / "a-0123456789abcdef0123.npz.lock").exists()  # not ours to remove: left alone
+
+
+# --- train-retriever keeps its finished epochs when stopped -------------------------------------
+def test_train_retriever_interrupted_keeps_the_last_finished_epoch(tmp_path, town3, monkeypatch, capsys):
+    """Ctrl-C (or SIGTERM: "finished work is kept") at epoch 178 of 1000 left no file: every epoch lost."""
+    pytest.importorskip("torch")
+    import torch
+
+    from bevclassic.cli import main
+    from bevclassic.learned import train as T
+    from bevclassic.learned.nets import load_model
+
+    real, calls = T._batch_loss, {"n": 0}
+
+    def stop_in_epoch_4(*a, **k):  # d3: one batch an epoch (3 samples x 4 windows < the batch size)
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(T, "_batch_loss", stop_in_epoch_4)
+    out = tmp_path / "model.pt"
+    assert main(["train-retriever", str(town3), "--out", str(out), "--epochs", "50", "--quiet"]) == 130
+    err = capsys.readouterr().err
+    partial = tmp_path / "model.pt.partial"
+    assert f"stopped in epoch 4 of 50; the model of epoch 3 is kept in {partial}" in err
+    assert not out.exists()  # an earlier model at --out would be replaced only by a finished run
+    assert torch.load(partial, weights_only=False)["meta"]["epochs_done"] == 3
+    load_model(partial)  # a usable model file
+    monkeypatch.setattr(T, "_batch_loss", real)
+    assert main(["train-retriever", str(town3), "--out", str(out), "--epochs", "2", "--quiet"]) == 0
+    assert out.is_file() and not partial.exists()  # a finished run: the model, no partial left

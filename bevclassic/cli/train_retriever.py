@@ -6,12 +6,15 @@ Example::
         --val data/heldout
     bevclassic eval data/heldout --preset learned --set retriever.options.model=models/tiny.pt
 
-Needs torch (``pip install 'bevclassic[learned]'``).
+Needs torch (``pip install 'bevclassic[learned]'``). Each finished epoch's model is kept in
+``MODEL.partial`` while training runs (an earlier MODEL is replaced only at the end): a run
+stopped by Ctrl-C or SIGTERM keeps its last finished epoch there, usable as a model.
 """
 from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 from .._io import check_out_file
 
@@ -116,12 +119,31 @@ def run(args) -> int:
     n = sum(len(d) for d in train_sets)
     print(f"training the learned retriever ({config.model.backbone} backbone) on {n} samples "
           f"from {len(train_sets)} dataset(s), {config.epochs} epochs", flush=True)
-    result = train(train_sets, config=config, val=val, progress=progress, on_epoch=on_epoch)
     from ..config import to_mapping
+    from . import Terminated
 
+    partial = Path(args.out + ".partial")
+    done = {"epochs": 0}
+
+    def checkpoint(model, history):  # an interrupted run kept nothing (hours of epochs lost)
+        save_model(partial, model, meta={"train_config": to_mapping(config), "history": list(history),
+                                         "datasets": [str(d) for d in args.datasets], "val": args.val,
+                                         "epochs_done": len(history), "finished": False})
+        done["epochs"] = len(history)
+
+    try:
+        result = train(train_sets, config=config, val=val, progress=progress, on_epoch=on_epoch,
+                       checkpoint=checkpoint)
+    except (KeyboardInterrupt, Terminated):
+        if done["epochs"]:
+            print(f"bevclassic train-retriever: stopped in epoch {done['epochs'] + 1} of {config.epochs}; the "
+                  f"model of epoch {done['epochs']} is kept in {partial} (use it as a model, or train again)",
+                  file=sys.stderr)
+        raise
     meta = {"train_config": to_mapping(config), "history": result.history,
             "datasets": [str(d) for d in args.datasets], "val": args.val}
     save_model(args.out, result.model, meta=meta)
+    partial.unlink(missing_ok=True)
     summary = {"model": args.out, "final_loss": result.history[-1]["loss"] if result.history else None}
     if val is not None:
         summary.update({f"val_{k}": v for k, v in evaluate(result.model, val, config=config).items()})

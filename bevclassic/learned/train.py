@@ -204,7 +204,8 @@ def _batch_loss(model, batch: list[Example], *, lambda_ce: float, sigma_d: float
 
 def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainConfig(), val: Dataset | None = None,
           progress: Callable | None = None, on_epoch: Callable[[dict], None] | None = None,
-          max_steps: int | None = None) -> TrainResult:
+          max_steps: int | None = None,
+          checkpoint: Callable[[CrossAttentionRetriever, list[dict]], None] | None = None) -> TrainResult:
     """Train a :class:`CrossAttentionRetriever` on ``dataset``.
 
     Parameters
@@ -216,6 +217,8 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
         called as ``progress(iterable, total=n_batches, desc="epoch i")``.
     on_epoch : called with each epoch's history dict.
     max_steps : stop after this many optimiser steps in total (for tests).
+    checkpoint : called after each epoch with the model and the history so far (e.g. to save it, so
+        that an interrupted run keeps its finished epochs).
     """
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1 (or None), got {max_steps}")
@@ -277,6 +280,8 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
         history.append(rec)
         if on_epoch is not None:
             on_epoch(rec)
+        if checkpoint is not None:
+            checkpoint(model, history)
         if steps >= total_steps:
             break
     model.eval()
