@@ -486,3 +486,31 @@ def test_train_retriever_interrupted_keeps_the_last_finished_epoch(tmp_path, tow
     monkeypatch.setattr(T, "_batch_loss", real)
     assert main(["train-retriever", str(town3), "--out", str(out), "--epochs", "2", "--quiet"]) == 0
     assert out.is_file() and not partial.exists()  # a finished run: the model, no partial left
+
+
+# --- map render stopped halfway leaves no old PNG beside the new sidecar ---------------------------
+def test_map_render_stopped_before_its_png_leaves_no_misplaced_base_map(tmp_path, monkeypatch):
+    """The old PNG (window A) stayed beside the new sidecar (window B, same size, 100 m east): a base map
+    that read fine and was 100 m off."""
+    from bevclassic import raster
+    from bevclassic.cli import main
+
+    geo = tmp_path / "roads.geojson"
+    geo.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [400, 0], [400, 20], [0, 20], [0, 0]]]}}]}))
+    out = tmp_path / "maps" / "town.png"
+    assert main(["map", "render", str(geo), "--out", str(out), "--window", "0", "-50", "100", "50"]) == 0
+    real = raster.write_bitmask_png
+
+    def stopped(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(raster, "write_bitmask_png", stopped)
+    assert main(["map", "render", str(geo), "--out", str(out), "--window", "100", "-50", "200", "50"]) == 130
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["bounds"] == [100, -50, 200, 50]
+    assert not out.exists()  # was: window A's pixels under window B's sidecar
+    monkeypatch.setattr(raster, "write_bitmask_png", real)
+    assert main(["map", "render", str(geo), "--out", str(out), "--window", "100", "-50", "200", "50"]) == 0
+    assert out.is_file()

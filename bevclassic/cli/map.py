@@ -112,6 +112,11 @@ def run(args) -> int:
     # the sidecar first and whole (a render stopped after it leaves a sidecar and no PNG, which the
     # next render replaces; a PNG without its sidecar would be refused as someone's picture)
     out.parent.mkdir(parents=True, exist_ok=True)
+    # an earlier render's PNG (and preview) go first: stopped between the new sidecar and the new PNG, the
+    # old PNG beside the new sidecar read as a base map of the new bounds (a shifted window of the same
+    # size: the same shape, silently misplaced); _check_render_outputs made sure they are ours
+    for old in (out, out.with_name(out.stem + "_preview.png")):
+        old.unlink(missing_ok=True)
     atomic_write_text(out.with_suffix(".json"), json.dumps(side, indent=1) + "\n")
     write_bitmask_png(out, raster.layers)
     h, w = frame.shape
