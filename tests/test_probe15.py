@@ -514,3 +514,30 @@ def test_map_render_stopped_before_its_png_leaves_no_misplaced_base_map(tmp_path
     monkeypatch.setattr(raster, "write_bitmask_png", real)
     assert main(["map", "render", str(geo), "--out", str(out), "--window", "100", "-50", "200", "50"]) == 0
     assert out.is_file()
+
+
+# --- dataset builders: counts and seeds are checked by the parser, not a traceback after the map ----
+@pytest.mark.parametrize("argv,expected", [
+    (["from-map", "MAP", "--samples", "1", "--frames", "0"], "argument --frames: expected a positive integer, got '0'"),
+    (["from-map", "MAP", "--samples", "1", "--seed", "-1"], "argument --seed: expected a non-negative integer, got '-1'"),
+    (["from-map", "MAP", "--samples", "0"], "argument --samples: expected a positive integer, got '0'"),
+    (["av2", "LOG", "--history", "-1"], "argument --history: expected a non-negative integer, got '-1'"),
+    (["nuscenes", "--dataroot", "R", "--max-samples", "0"], "argument --max-samples: expected a positive integer"),
+])
+def test_dataset_builders_check_counts_and_seeds_before_any_work(tmp_path, capsys, argv, expected):
+    """--frames 0 / --seed -1: a ValueError traceback after the map was read and dataset.json, from_map.json and
+    samples.jsonl.part written; av2 --history -1 built a dataset without history, silently."""
+    from bevclassic.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["dataset", *argv, "--out", str(tmp_path / "ds")])
+    assert e.value.code == 2 and expected in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
+
+
+def test_synth_sensors_must_name_one(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["synth", "--out", str(tmp_path / "s"), "--sensors", ","])
+    assert "argument --sensors: expected one or more of lidar, camera" in capsys.readouterr().err

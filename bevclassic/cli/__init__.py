@@ -37,6 +37,26 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1 (counts of samples, frames)."""
+    return _whole(text, 1, "a positive integer")
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: a whole number >= 0 (seeds, history lengths)."""
+    return _whole(text, 0, "a non-negative integer")
+
+
+def _whole(text: str, lo: int, what: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = None
+    if v is None or v < lo:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return v
+
+
 def add_verbosity(p, *, quiet: str = "no progress bar, only the results",
                   verbose: str = "more detail as it goes (stderr)") -> None:
     """``--quiet`` / ``--verbose`` (exclusive), the same on every long command."""

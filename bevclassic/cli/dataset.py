@@ -10,6 +10,8 @@ from __future__ import annotations
 import sys
 import time
 
+from . import non_negative_int, positive_int
+
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
 MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
 
@@ -22,21 +24,21 @@ def add_arguments(p):
     n.add_argument("--version", default="v1.0-trainval", help="tables version (default v1.0-trainval)")
     n.add_argument("--split", default="val", help="val, train, mini_val, mini_train or all (default val)")
     n.add_argument("--scenes", nargs="+", default=None, help="explicit scene names instead of the split")
-    n.add_argument("--history", type=int, default=2, help="previous keyframes per sample (default 2)")
+    n.add_argument("--history", type=non_negative_int, default=2, help="previous keyframes per sample (default 2)")
     n.add_argument("--no-gt-query", action="store_true", help="reference sensors only, no ground-truth query")
     n.add_argument("--no-cameras", action="store_true", help="do not reference the six cameras")
     n.add_argument("--map-mode", choices=("per-sample", "shared"), default="per-sample",
                    help="500 m map crop per sample (paper, default) or one map per location")
-    n.add_argument("--max-samples", type=int, default=None, help="stop after this many samples")
+    n.add_argument("--max-samples", type=positive_int, default=None, help="stop after this many samples")
 
     f = sub.add_parser("from-map", help="ground-truth queries on a vector map (paper's GT-segmentation protocol)")
     f.add_argument("map", help="vector map file")
     f.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
-    f.add_argument("--samples", type=int, required=True, help="number of samples")
+    f.add_argument("--samples", type=positive_int, required=True, help="number of samples")
     f.add_argument("--level", choices=("clean", "noisy", "hard"), default="clean",
                    help="query corruption level (default clean)")
-    f.add_argument("--frames", type=int, default=1, help="frames per sample (1 = no history)")
+    f.add_argument("--frames", type=positive_int, default=1, help="frames per sample (1 = no history)")
     f.add_argument("--map-mode", choices=("auto", "shared", "per-sample"), default="auto",
                    help="one shared map or a crop per sample (auto: shared when the map is small)")
     f.add_argument("--name", default=None, help="map/sample name prefix (default: the map file's stem)")
@@ -45,11 +47,11 @@ def add_arguments(p):
     a.add_argument("logdir", help="log folder (city_SE3_egovehicle.feather, sensors/lidar/, map/)")
     a.add_argument("--lidar", choices=("feather", "derived"), default="feather",
                    help="reference the raw feather sweeps or derived/<ts>.npz (default feather)")
-    a.add_argument("--history", type=int, default=1, help="previous sweeps per sample (default 1)")
+    a.add_argument("--history", type=non_negative_int, default=1, help="previous sweeps per sample (default 1)")
 
     for sp in (n, f, a):
         sp.add_argument("--out", required=True, help="output dataset folder")
-        sp.add_argument("--seed", type=int, default=0, help="window/pose seed (default 0)")
+        sp.add_argument("--seed", type=non_negative_int, default=0, help="window/pose seed (default 0)")
         sp.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
         sp.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
         sp.add_argument("--max-raster-mb", type=float, default=None, metavar="MB",
@@ -95,9 +97,6 @@ def run(args) -> int:
             from ..builders import build_from_map
             from ..vector import read_vector_map
 
-            if args.samples < 1:
-                print("bevclassic dataset from-map: error: --samples must be >= 1", file=sys.stderr)
-                return 2
             if args.name is not None:  # before the map is read and rendered
                 from ..dataset import inner_file_name
 

@@ -5,7 +5,7 @@ import argparse
 import sys
 import time
 
-from . import add_verbosity
+from . import add_verbosity, non_negative_int, positive_int
 
 
 def _sensors(text: str) -> tuple[str, ...]:
@@ -13,29 +13,12 @@ def _sensors(text: str) -> tuple[str, ...]:
 
     names = tuple(s.strip() for s in text.split(",") if s.strip())
     bad = [s for s in names if s not in SENSORS]
+    if not names:  # "," or "": no sensor at all, which simulated none without a word
+        raise argparse.ArgumentTypeError(f"expected one or more of {', '.join(SENSORS)} (comma-separated), "
+                                         f"got {text!r}")
     if bad:
         raise argparse.ArgumentTypeError(f"unknown sensor(s) {', '.join(bad)}; choose from {', '.join(SENSORS)}")
     return names
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return v
 
 
 def _level(text: str):
@@ -77,12 +60,12 @@ def _level(text: str):
 
 def add_arguments(p):
     p.add_argument("--out", required=True, help="dataset folder to write")
-    p.add_argument("--seed", type=_seed, default=0, help="town and sample seed (default 0)")
-    p.add_argument("--samples", type=_positive_int, default=100, help="number of samples (default 100)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="town and sample seed (default 0)")
+    p.add_argument("--samples", type=positive_int, default=100, help="number of samples (default 100)")
     p.add_argument("--level", type=_level, default="noisy", metavar="LEVEL",
                    help="perception corruption of the queries: clean, noisy (default), hard, or a JSON "
                         'file of CorruptionLevel fields, e.g. {"base": "noisy", "marking_drop": 0.5}')
-    p.add_argument("--frames", type=_positive_int, default=1,
+    p.add_argument("--frames", type=positive_int, default=1,
                    help="frames per sample; K > 1 adds K-1 history frames 5 m apart (default 1)")
     p.add_argument("--style", choices=("organic", "grid"), default="organic",
                    help="irregular town or regular Manhattan grid (default organic)")
