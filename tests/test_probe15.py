@@ -541,3 +541,13 @@ def test_synth_sensors_must_name_one(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["synth", "--out", str(tmp_path / "s"), "--sensors", ","])
     assert "argument --sensors: expected one or more of lidar, camera" in capsys.readouterr().err
+
+
+def test_demo_seed_below_zero_is_a_usage_error(tmp_path, capsys):
+    """demo --seed -1: a ValueError traceback from the town writer."""
+    from bevclassic.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["demo", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "-1"])
+    assert e.value.code == 2 and "argument --seed: expected a non-negative integer, got '-1'" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

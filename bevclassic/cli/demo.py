@@ -12,15 +12,15 @@ import sys
 import time
 from pathlib import Path
 
-from . import add_verbosity
+from . import add_verbosity, non_negative_int, positive_int
 
 
 def add_arguments(p):
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--samples", type=int, default=40, help="synthetic samples (default 40)")
+    p.add_argument("--samples", type=positive_int, default=40, help="synthetic samples (default 40)")
     p.add_argument("--level", default="noisy", choices=("clean", "noisy", "hard"))
-    p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--seed", type=non_negative_int, default=7)
+    p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--preset", default=None, help="preset (default: the default preset)")
     p.add_argument("--fresh", action="store_true", help="delete OUT first (default: resume)")
     add_verbosity(p, quiet="no progress bars, only the results",
