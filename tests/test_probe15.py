@@ -551,3 +551,24 @@ def test_demo_seed_below_zero_is_a_usage_error(tmp_path, capsys):
         main(["demo", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "-1"])
     assert e.value.code == 2 and "argument --seed: expected a non-negative integer, got '-1'" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+# --- a sweep with no ground cell near the sensor; a sweep in millimetres ---------------------------
+def test_ground_estimate_without_any_ground_cell_and_a_sweep_in_millimetres(tmp_path):
+    """Every point beyond the ground surface's 75 m: UnboundLocalError 'keep' (a traceback from `bev`); a
+    sweep in millimetres (an .npy, no layout check) went the same way instead of being named."""
+    from bevclassic.lidar.ground import estimate_ground
+    from bevclassic.lidar.io import read_point_cloud
+
+    rng = np.random.default_rng(4)
+    ang, r = rng.uniform(0, 2 * np.pi, 3000), rng.uniform(100, 400, 3000)
+    xyz = np.c_[r * np.cos(ang), r * np.sin(ang), np.full(3000, -1.8)]
+    g = estimate_ground(xyz)
+    assert not g.support.any() and np.allclose(g.height, -1.8, atol=0.05)  # the plane, no own support
+    pts = np.c_[rng.uniform(-30, 30, (500, 2)), np.full(500, -1.8), rng.uniform(0, 1, 500)]
+    np.save(tmp_path / "m.npy", pts)
+    assert len(read_point_cloud(tmp_path / "m.npy")) == 500
+    pts[:, :3] *= 1000
+    np.save(tmp_path / "mm.npy", pts)
+    with pytest.raises(InputError, match=r"500 of 500 points lie more than 500 m from the sensor .*millimetres"):
+        read_point_cloud(tmp_path / "mm.npy")

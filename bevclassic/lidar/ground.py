@@ -300,8 +300,8 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
     if cfg.max_slope > 0 and np.any(have):
         reachable = _reachable(low_res, have, n, origin, cfg, origin_xy)
         have &= reachable
-    if not np.any(have):
-        height = np.zeros((n, n))
+    if not np.any(have):  # no cell with ground returns (every point beyond extent_m): a flat plane, no support
+        height, keep = np.zeros((n, n)), np.zeros((n, n), bool)
     else:
         vals = np.where(have, low_res, 0.0)
         keep = have.copy()

@@ -16,7 +16,8 @@ Formats (``sensors.lidar_format``):
 
 Bad input (missing file, empty cloud, a file whose size is not a whole number of
 records, a ``.bin`` whose values do not fit its format, e.g. nuScenes records read as KITTI,
-a truncated ``.pcd``/``.ply``, a cloud of NaNs) raises :class:`~bevclassic.errors.InputError` naming the file.
+a truncated ``.pcd``/``.ply``, a cloud of NaNs, a cloud mostly more than 500 m from the sensor: millimetres
+or a world frame) raises :class:`~bevclassic.errors.InputError` naming the file.
 So does a file that holds, or whose header promises, more than :func:`max_points` points
 (``$BEVCLASSIC_MAX_POINTS``, default 50 million), said before any memory is allocated for them.
 """
@@ -274,6 +275,11 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
                          f"dropped); at least {min_points} are needed", file=path)
+    far = np.abs(xyz[finite]).max(axis=1) > _MAX_COORD_M
+    if far.mean() > 0.5:  # no sweep is mostly beyond any lidar's range: another unit or a world frame
+        raise InputError(f"{int(far.sum())} of {int(finite.sum())} points lie more than {_MAX_COORD_M:g} m from the "
+                         f"sensor (e.g. {xyz[finite][far][0].round(1).tolist()}): millimetres, or a map / world "
+                         f"frame? A sweep is read in metres in its sensor (or ego) frame", file=path)
     return PointCloud(xyz[finite].astype(np.float32),
                       None if inten is None else inten[finite].astype(np.float32),
                       None if ring is None else np.asarray(ring).reshape(-1)[finite], n_drop)
