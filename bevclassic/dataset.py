@@ -307,6 +307,11 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOR = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
 
 
+def _is_png(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(8) == _PNG_SIGNATURE
+
+
 def png_header(path: Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding it."""
     with open(path, "rb") as f:
@@ -571,6 +576,11 @@ class Dataset:
             import cv2
 
             vp = self.resolve(valid_rel, key=key + "_valid", line=sample.line)
+            if vp.is_file() and _is_png(vp):
+                w, h = png_header(vp)[:2]  # the size before decoding (a 30000 x 30000 mask: 900 MB)
+                if (h, w) != frame.shape:
+                    raise DatasetError(f"validity mask shape {(h, w)} != query shape {frame.shape}",
+                                       file=samples_path, line=sample.line, key=key + "_valid")
             img = cv2.imread(str(vp), cv2.IMREAD_UNCHANGED) if vp.is_file() else None
             if img is None:
                 raise DatasetError(f"validity mask not found or unreadable: {vp}", file=samples_path,

@@ -572,3 +572,38 @@ def test_ground_estimate_without_any_ground_cell_and_a_sweep_in_millimetres(tmp_
     np.save(tmp_path / "mm.npy", pts)
     with pytest.raises(InputError, match=r"500 of 500 points lie more than 500 m from the sensor .*millimetres"):
         read_point_cloud(tmp_path / "mm.npy")
+
+
+# --- a camera image or validity mask is sized from its header before it is decoded -----------------
+def test_camera_image_and_query_valid_are_sized_before_decoding(tmp_path, monkeypatch):
+    """A 30000 x 30000 JPEG of 14 MB decoded to 2.7 GB (then an RGB copy) before anything looked at it; a
+    validity mask was decoded whole before its size was compared with the query's."""
+    import cv2
+
+    from bevclassic import raster
+    from bevclassic.camera.rig import read_image
+    from bevclassic.dataset import Dataset
+    from bevclassic.errors import DatasetError
+    from test_dataset import _hand_made
+
+    img = tmp_path / "cam.jpg"
+    cv2.imwrite(str(img), np.zeros((600, 1000, 3), np.uint8))
+    assert read_image(img).shape == (600, 1000, 3)
+    raster.set_max_raster_mb(1)  # 1000 x 600 x 6 bytes = 3.4 MiB
+    try:
+        with pytest.raises(raster.RasterTooLargeError, match=r"camera image cam.jpg would be 1000 x 600 px"):
+            read_image(img, key="sensors.cameras[0].image")
+    finally:
+        raster.set_max_raster_mb(None)
+    root = _hand_made(tmp_path / "ds")
+    cv2.imwrite(str(root / "queries" / "big_valid.png"), np.ones((2000, 3000), np.uint8))
+    lines = [json.loads(t) for t in (root / "samples.jsonl").read_text().splitlines()]
+    lines[1]["query_valid"] = "queries/big_valid.png"
+    (root / "samples.jsonl").write_text("\n".join(json.dumps(t) for t in lines) + "\n")
+    ds = Dataset(root)
+    real = cv2.imread
+    monkeypatch.setattr(cv2, "imread", lambda p, *a: (_ for _ in ()).throw(AssertionError("decoded"))
+                        if str(p).endswith("big_valid.png") else real(p, *a))
+    with pytest.raises(DatasetError, match=r"samples.jsonl:2, key 'query_valid': validity mask shape \(2000, 3000\) "
+                                           r"!= query shape \(200, 200\)"):
+        ds.load_query(ds["s1"])

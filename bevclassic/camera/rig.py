@@ -127,15 +127,41 @@ class Camera:
                       (int(round(w * factor)), int(round(h * factor))))
 
 
+def _image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's or JPEG's header, without decoding it; None for other files."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if head[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 9 <= len(head):  # JPEG segments up to the frame header (SOF0-15 but DHT, JPG, DAC)
+        if head[i] != 0xFF:
+            return None
+        marker, size = head[i + 1], int.from_bytes(head[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big")
+        i += 2 + size
+    return None
+
+
 def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None,
                line: int | None = None) -> np.ndarray:
-    """Read a colour image as (H, W, 3) uint8 RGB; errors name the referencing file/key."""
+    """Read a colour image as (H, W, 3) uint8 RGB; errors name the referencing file/key. A PNG or
+    JPEG is checked against the raster limit from its header first (a 30000 x 30000 JPEG of 1 MB
+    decoded to 2.7 GB, then copied to RGB)."""
     import cv2
+
+    from ..raster import check_raster_size
 
     path = Path(path)
     where = dict(file=file_for_errors or path, line=line, key=key)
     if not path.is_file():
         raise InputError(f"image file not found: {path}", **where)
+    size = _image_size(path)
+    if size is not None:  # BGR decode and the RGB copy: 6 bytes a pixel
+        check_raster_size((size[1], size[0]), 3, 2.0, what=f"camera image {path.name}", **where)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"cannot decode image {path}", **where)
