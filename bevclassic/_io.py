@@ -132,6 +132,16 @@ def nearest_existing(path: Path) -> Path:
     return p
 
 
+def dangling_link(path: Path) -> str:
+    """Why ``path`` cannot be created because it, or a folder on the way to it, is a symlink to
+    nothing ("" when none is): ``mkdir`` then fails with a bare "File exists"."""
+    p = Path(path).absolute()
+    for a in (p, *p.parents):
+        if a.is_symlink() and not a.exists():
+            return f"{a} is a symlink to {os.readlink(a)}, which does not exist (create it, or remove the link)"
+    return ""
+
+
 def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be a writable output folder: an existing
     folder we can create files in, or a path whose nearest existing parent is one.
@@ -139,6 +149,8 @@ def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{option} must be a folder, but this is a file", file=path)
+    if dangling_link(path):  # was: "File exists: PATH" from mkdir, after the work before it
+        raise InputError(f"{option} cannot be created: {dangling_link(path)}", file=path)
     base = nearest_existing(path)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)

@@ -541,13 +541,15 @@ def check_limits() -> None:
 def _unusable_index_cache(ds: Dataset) -> str:
     """Why the map index cache folder cannot be written ("" when it can): BEVCLASSIC_INDEX_CACHE
     naming a file, a read-only dataset folder."""
-    from ._io import nearest_existing
+    from ._io import dangling_link, nearest_existing
     from .mapindex import cache_dir
 
     folder = cache_dir(ds.root)
     base = nearest_existing(folder)
     if folder.exists() and not folder.is_dir():
         why = "it is a file"
+    elif dangling_link(folder):  # mkdir fails: every run built the index again, without a word
+        why = dangling_link(folder)
     elif not base.is_dir():
         why = f"{base} is a file"
     elif not os.access(base, os.W_OK | os.X_OK):

@@ -607,3 +607,26 @@ def test_camera_image_and_query_valid_are_sized_before_decoding(tmp_path, monkey
     with pytest.raises(DatasetError, match=r"samples.jsonl:2, key 'query_valid': validity mask shape \(2000, 3000\) "
                                            r"!= query shape \(200, 200\)"):
         ds.load_query(ds["s1"])
+
+
+# --- an output or cache folder behind a dangling symlink ---------------------------------------------
+def test_a_dangling_symlink_as_out_or_index_cache_is_named(tmp_path, town3, monkeypatch, capsys):
+    """mkdir said "File exists: PATH" (eval, localize, synth, bev, index); as BEVCLASSIC_INDEX_CACHE every run
+    built the index again without a word."""
+    import os
+
+    from bevclassic.cli import main
+
+    link = tmp_path / "link"
+    os.symlink(tmp_path / "nowhere" / "deep", link)
+    why = f"{link} is a symlink to {tmp_path / 'nowhere' / 'deep'}, which does not exist"
+    assert main(["eval", str(town3), "--out", str(link), "-q", "--no-plots"]) != 0
+    assert why in capsys.readouterr().err
+    assert main(["synth", "--out", str(link / "ds"), "--samples", "1", "-q"]) != 0
+    assert why in capsys.readouterr().err
+    monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(link))
+    assert main(["index", str(town3)]) == 2
+    assert why in capsys.readouterr().err
+    assert main(["eval", str(town3), "--out", str(tmp_path / "run"), "-q", "--no-plots", "--limit", "1"]) == 0
+    err = capsys.readouterr().err
+    assert f"the map index cache {link} cannot be written ({why}" in err
