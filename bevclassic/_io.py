@@ -218,6 +218,8 @@ def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
         raise InputError(f"{option} must be a file path, but this is a folder", file=path)
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"{option} cannot be written: permission denied", file=path)
+    if dangling_link(path.parent):
+        raise InputError(f"{option} cannot be created: {dangling_link(path.parent)}", file=path)
     base = nearest_existing(path.parent)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)

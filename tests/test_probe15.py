@@ -630,3 +630,23 @@ def test_a_dangling_symlink_as_out_or_index_cache_is_named(tmp_path, town3, monk
     assert main(["eval", str(town3), "--out", str(tmp_path / "run"), "-q", "--no-plots", "--limit", "1"]) == 0
     err = capsys.readouterr().err
     assert f"the map index cache {link} cannot be written ({why}" in err
+
+
+def test_a_dangling_symlink_on_the_way_to_an_out_file_is_named(tmp_path, town3, capsys):
+    import os
+
+    from bevclassic.cli import main
+
+    link = tmp_path / "link"
+    os.symlink(tmp_path / "nowhere", link)
+    why = f"{link} is a symlink to {tmp_path / 'nowhere'}, which does not exist"
+    assert main(["index", str(town3 / "maps" / "town.png"), "--out", str(link / "town.npz")]) == 2
+    assert why in capsys.readouterr().err  # before the build, not "File exists" after it
+    assert main(["eval-compare", str(town3), "--out", str(link / "t.md")]) != 0
+    assert why in capsys.readouterr().err
+    geo = tmp_path / "roads.geojson"
+    geo.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"},
+         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [400, 0], [400, 20], [0, 20], [0, 0]]]}}]}))
+    assert main(["dataset", "from-map", str(geo), "--samples", "1", "--out", str(link / "ds")]) != 0
+    assert why in capsys.readouterr().err

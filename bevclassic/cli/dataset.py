@@ -78,9 +78,13 @@ def run(args) -> int:
         return 2
     from ..dataset import DatasetWriter
 
+    from .._io import check_out_dir
+    from ..errors import InputError
+
     try:  # the target folder before any source is read (a city map takes a while)
+        check_out_dir(args.out)
         DatasetWriter.check_target(args.out, overwrite=args.overwrite)
-    except FileExistsError as e:
+    except (FileExistsError, InputError) as e:
         print(f"bevclassic dataset {args.dataset_command}: error: {e}", file=sys.stderr)
         return 1
     t0 = time.time()

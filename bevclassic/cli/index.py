@@ -82,6 +82,13 @@ def run(args) -> int:
             print(f"bevclassic index: error: --out {args.out} is a folder; a single map's index is a file "
                   f"(e.g. --out {Path(args.out) / (target.stem + '.npz')})", file=sys.stderr)
             return 2
+        from .._io import check_out_file
+
+        try:  # before the build: a folder that cannot be made (a dangling symlink) failed after it
+            check_out_file(args.out)
+        except InputError as e:
+            print(f"bevclassic index: error: {e}", file=sys.stderr)
+            return 2
         from ..raster import CLASSES
 
         classes = CLASSES
