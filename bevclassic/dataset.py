@@ -314,6 +314,8 @@ def _is_png(path: Path) -> bool:
 
 def png_header(path: Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding it."""
+    if path.exists() and not path.is_file():  # opening a FIFO named like a query waited forever (validate hung)
+        raise DatasetError("not a regular file (a folder, a FIFO or a device), not a PNG", file=path)
     with open(path, "rb") as f:
         head = f.read(26)
     if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":

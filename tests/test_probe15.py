@@ -650,3 +650,22 @@ def test_a_dangling_symlink_on_the_way_to_an_out_file_is_named(tmp_path, town3, 
          "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [400, 0], [400, 20], [0, 20], [0, 0]]]}}]}))
     assert main(["dataset", "from-map", str(geo), "--samples", "1", "--out", str(link / "ds")]) != 0
     assert why in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "mkfifo"), reason="no FIFOs here")
+def test_a_fifo_named_like_a_query_png_is_an_error_not_a_hang(tmp_path):
+    """validate opened it to read the PNG header and waited for a writer forever."""
+    import os
+    import subprocess
+    import sys
+
+    from test_dataset import _hand_made
+
+    root = _hand_made(tmp_path / "ds")
+    (root / "queries" / "s0.png").unlink()
+    os.mkfifo(root / "queries" / "s0.png")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    r = subprocess.run([sys.executable, "-m", "bevclassic", "validate", str(root)], capture_output=True, text=True,
+                       timeout=60, env=env)
+    assert r.returncode == 1
+    assert "samples.jsonl:1, key 'query': not a regular file (a folder, a FIFO or a device)" in r.stderr
