@@ -669,3 +669,14 @@ def test_a_fifo_named_like_a_query_png_is_an_error_not_a_hang(tmp_path):
                        timeout=60, env=env)
     assert r.returncode == 1
     assert "samples.jsonl:1, key 'query': not a regular file (a folder, a FIFO or a device)" in r.stderr
+
+
+def test_localize_says_when_it_fused_fewer_frames_than_asked(tmp_path, town3, capsys):
+    """`localize --set frames=3` on a sample without history printed nothing about it (eval does say so)."""
+    from bevclassic.cli import main
+
+    sid = json.loads((town3 / "samples.jsonl").read_text().splitlines()[0])["id"]
+    assert main(["localize", str(town3), "--id", sid, "--out", str(tmp_path / "b"), "--set", "frames=3"]) == 0
+    assert "  frames    1 of 3 fused (fewer than asked: the sample's history is shorter)" in capsys.readouterr().out
+    assert main(["localize", str(town3), "--id", sid, "--out", str(tmp_path / "b")]) == 0
+    assert "frames" not in capsys.readouterr().out.split("top-1 cell")[0]  # frames=1: nothing to say
