@@ -680,3 +680,22 @@ def test_localize_says_when_it_fused_fewer_frames_than_asked(tmp_path, town3, ca
     assert "  frames    1 of 3 fused (fewer than asked: the sample's history is shorter)" in capsys.readouterr().out
     assert main(["localize", str(town3), "--id", sid, "--out", str(tmp_path / "b")]) == 0
     assert "frames" not in capsys.readouterr().out.split("top-1 cell")[0]  # frames=1: nothing to say
+
+
+def test_demo_help_says_what_a_rerun_reuses(tmp_path, capsys):
+    """--help said "--fresh: delete OUT first (default: resume)": a re-run does not resume the evaluation (it
+    deletes eval/ and runs it again, reusing only the generated dataset), and --fresh deletes only its parts."""
+    from bevclassic.cli import main
+
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--samples", "1", "--workers", "1", "-q"]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "generating a synthetic town" not in printed  # the dataset is reused
+    assert json.loads((out / "eval" / "metrics.json").read_text())["n_samples"] == 1
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: resume)" not in text and "the evaluation always runs again" in text

@@ -22,7 +22,9 @@ def add_arguments(p):
     p.add_argument("--seed", type=non_negative_int, default=7)
     p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--preset", default=None, help="preset (default: the default preset)")
-    p.add_argument("--fresh", action="store_true", help="delete OUT first (default: resume)")
+    p.add_argument("--fresh", action="store_true",
+                   help="delete the demo's data/, eval/ and localize/ in OUT first (default: reuse the synthetic "
+                        "dataset it generated before; the evaluation always runs again)")
     add_verbosity(p, quiet="no progress bars, only the results",
                   verbose="also one line per sample as it finishes (stderr)")
 
