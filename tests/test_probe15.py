@@ -311,6 +311,8 @@ def test_bev_refuses_T_or_format_for_a_dataset_sample_and_id_for_a_file(tmp_path
     cloud = ds / json.loads((ds / "samples.jsonl").read_text().splitlines()[0])["sensors"]["lidar"]
     assert main(["bev", str(cloud), "--id", sid, "--out", str(tmp_path / "b"), "-q"]) != 0
     assert f"--id {sid} names a sample of a dataset folder" in capsys.readouterr().err
+    assert main(["bev", str(cloud), "--history", "5", "--out", str(tmp_path / "b"), "-q"]) != 0
+    assert "--history 5 accumulates a dataset sample's sensors.lidar_history" in capsys.readouterr().err
     assert not (tmp_path / "b" / "bev.png").exists()
     assert main(["bev", str(ds), "--id", sid, "--out", str(tmp_path / "b"), "-q"]) == 0
     assert (tmp_path / "b" / "bev.png").is_file()

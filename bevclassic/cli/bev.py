@@ -116,6 +116,9 @@ def _load_input(args):
     if args.id:
         raise InputError(f"--id {args.id} names a sample of a dataset folder; {src.name} is a point-cloud file",
                          file=src)
+    if args.history:  # it was ignored: a file is one sweep, with no sensors.lidar_history to accumulate
+        raise InputError(f"--history {args.history} accumulates a dataset sample's sensors.lidar_history; "
+                         f"{src.name} is one sweep", file=src)
     sensors = {"lidar": src.name}
     if args.format:
         sensors["lidar_format"] = args.format
