@@ -176,6 +176,10 @@ def _check_metrics(m: dict, path: Path) -> None:
     def missing(key: str):
         return InputError("missing, or not what eval writes", file=path, key=key)
 
+    def number(value, key: str) -> None:  # a hand-edited "x" was a ValueError traceback in the table
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise InputError(f"must be a number (or null), got {value!r:.40}", file=path, key=key)
+
     splits = m.get("splits")
     if not isinstance(splits, dict):
         raise missing("splits")
@@ -189,6 +193,24 @@ def _check_metrics(m: dict, path: Path) -> None:
             for k in sub or ():
                 if not isinstance(s[key], dict) or k not in s[key]:
                     raise missing(f"splits.{split}.{key}.{k}")
+                number(s[key][k], f"splits.{split}.{key}.{k}")
+            if not sub:
+                number(s[key], f"splits.{split}.{key}")
+        it = s.get("integrity")
+        if it:
+            at = it.get("at") if isinstance(it, dict) else None
+            if not isinstance(at, dict) or not isinstance(at.get("0.9"), dict):
+                raise missing(f"splits.{split}.integrity.at.0.9")
+            for key, v in (("ece", it.get("ece")), ("sure_and_wrong", it.get("sure_and_wrong")),
+                           ("at.0.9.coverage", at["0.9"].get("coverage")),
+                           ("at.0.9.precision", at["0.9"].get("precision"))):
+                number(v, f"splits.{split}.integrity.{key}")
+    timing = m.get("timing")
+    if timing is not None:
+        number(timing.get("mean_cpu_ms") if isinstance(timing, dict) else timing, "timing.mean_cpu_ms")
+    frames = m.get("frames_used")
+    if frames is not None and (not isinstance(frames, dict) or not all(str(k).isdigit() for k in frames)):
+        raise InputError("must map frame counts (\"1\", \"2\", ...) to sample counts", file=path, key="frames_used")
 
 
 def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:

@@ -701,3 +701,20 @@ def test_demo_help_says_what_a_rerun_reuses(tmp_path, capsys):
         main(["demo", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "(default: resume)" not in text and "the evaluation always runs again" in text
+
+
+def test_eval_compare_names_a_hand_edited_value_in_metrics_json(tmp_path, town3, monkeypatch, capsys):
+    """A string where eval writes a number ("top1x1": "x") was a ValueError traceback from the table."""
+    import bevclassic as bc
+    from bevclassic.cli import main
+
+    monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(tmp_path / "cache"))
+    bc.evaluate(town3, tmp_path / "run", limit=1, plots=False)
+    assert main(["eval-compare", str(tmp_path / "run")]) == 0
+    capsys.readouterr()
+    path = tmp_path / "run" / "metrics.json"
+    m = json.loads(path.read_text())
+    m["splits"]["overall"]["top1x1"] = "x"
+    path.write_text(json.dumps(m))
+    assert main(["eval-compare", str(tmp_path / "run")]) != 0
+    assert "metrics.json, key 'splits.overall.top1x1': must be a number (or null), got 'x'" in capsys.readouterr().err
