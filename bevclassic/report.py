@@ -159,6 +159,9 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
         if not isinstance(out[-1], dict):
             raise InputError(f"must be a JSON object, got {type(out[-1]).__name__}", file=p)
     _check_metrics(out[0], folder / "metrics.json")
+    if not isinstance(out[1].get("localizer", {}), dict):  # {"localizer": 5}: an AttributeError traceback
+        raise InputError(f"must be an object of localizer options, got {out[1]['localizer']!r:.40}",
+                         file=folder / "config.json", key="localizer")
     return out[0], out[1]
 
 

@@ -718,3 +718,10 @@ def test_eval_compare_names_a_hand_edited_value_in_metrics_json(tmp_path, town3,
     path.write_text(json.dumps(m))
     assert main(["eval-compare", str(tmp_path / "run")]) != 0
     assert "metrics.json, key 'splits.overall.top1x1': must be a number (or null), got 'x'" in capsys.readouterr().err
+    m["splits"]["overall"]["top1x1"] = 1.0
+    path.write_text(json.dumps(m))
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    cfg["localizer"] = 5
+    (tmp_path / "run" / "config.json").write_text(json.dumps(cfg))
+    assert main(["eval-compare", str(tmp_path / "run")]) != 0  # was: AttributeError 'int' ... 'get'
+    assert "config.json, key 'localizer': must be an object of localizer options, got 5" in capsys.readouterr().err
