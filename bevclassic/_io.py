@@ -3,6 +3,7 @@ output-path checks for the commands, and the lock that keeps one writer per fold
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import sys
@@ -13,8 +14,23 @@ from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
-__all__ = ["load_json", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
+__all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
            "FolderLock", "FolderLockedError", "LOCK_FILE"]
+
+
+def _json_int(text: str) -> int | float:
+    v = int(text)
+    try:
+        float(v)
+    except OverflowError:  # past float range: the finite-number checks then name the key
+        return -math.inf if v < 0 else math.inf
+    return v
+
+
+def json_loads(text: str) -> Any:
+    """``json.loads`` of a user's file: an integer literal past float range (``1000...0``, 400
+    digits) reads as +-inf, where math.isfinite on it raised OverflowError, a traceback."""
+    return json.loads(text, parse_int=_json_int)
 
 
 def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError) -> Any:
@@ -26,7 +42,7 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
         raise error(f"{what} not found", file=path)
     try:
         # utf-8-sig: a byte-order mark (some Windows editors write one) is not an error
-        return json.loads(path.read_text(encoding="utf-8-sig"))
+        return json_loads(path.read_text(encoding="utf-8-sig"))
     except json.JSONDecodeError as e:
         raise error(f"malformed JSON ({e.msg} at line {e.lineno} column {e.colno})",
                     file=path, line=e.lineno) from None
@@ -116,6 +132,16 @@ def nearest_existing(path: Path) -> Path:
     return p
 
 
+def dangling_link(path: Path) -> str:
+    """Why ``path`` cannot be created because it, or a folder on the way to it, is a symlink to
+    nothing ("" when none is): ``mkdir`` then fails with a bare "File exists"."""
+    p = Path(path).absolute()
+    for a in (p, *p.parents):
+        if a.is_symlink() and not a.exists():
+            return f"{a} is a symlink to {os.readlink(a)}, which does not exist (create it, or remove the link)"
+    return ""
+
+
 def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be a writable output folder: an existing
     folder we can create files in, or a path whose nearest existing parent is one.
@@ -123,6 +149,8 @@ def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{option} must be a folder, but this is a file", file=path)
+    if dangling_link(path):  # was: "File exists: PATH" from mkdir, after the work before it
+        raise InputError(f"{option} cannot be created: {dangling_link(path)}", file=path)
     base = nearest_existing(path)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
@@ -190,6 +218,8 @@ def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
         raise InputError(f"{option} must be a file path, but this is a folder", file=path)
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"{option} cannot be written: permission denied", file=path)
+    if dangling_link(path.parent):
+        raise InputError(f"{option} cannot be created: {dangling_link(path.parent)}", file=path)
     base = nearest_existing(path.parent)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)

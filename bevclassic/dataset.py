@@ -26,7 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import listing, load_json
+from ._io import json_loads, listing, load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
@@ -74,6 +74,12 @@ def _matrix(v, n, *, file, line, key) -> np.ndarray:
     if m.shape != (n, n) or not np.all(np.isfinite(m)):
         raise DatasetError(f"must be a finite {n}x{n} matrix, got shape {m.shape}", file=file,
                            line=line, key=key)
+    from .geometry import intrinsics_problem, rigid_transform_problem
+
+    # the format's 4x4 matrices map a sensor frame into the ego frame, its 3x3 ones are intrinsics
+    problem = rigid_transform_problem(m) if n == 4 else intrinsics_problem(m)
+    if problem:
+        raise DatasetError(problem, file=file, line=line, key=key)
     return m
 
 
@@ -101,7 +107,7 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
             if not text.strip():
                 continue
             try:
-                yield i, json.loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
+                yield i, json_loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
             except json.JSONDecodeError as e:
                 raise DatasetError(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
             except RecursionError:
@@ -267,6 +273,14 @@ def _check_sensors(s, *, file, line):
         if rec.get("lidar_format") is not None and rec["lidar_format"] not in LIDAR_FORMATS:
             raise DatasetError(f"must be one of {list(LIDAR_FORMATS)}, got {rec['lidar_format']!r}", file=file,
                                line=line, key=f"{k}.lidar_format")
+        if rec.get("lidar_format") is None:  # the reader guesses it from the file name: so does the check
+            from .lidar.io import guess_format
+
+            try:
+                guess_format(rec["lidar"])
+            except InputError:
+                raise DatasetError(f"missing, and {rec['lidar']!r} does not tell it by its name: give one of "
+                                   f"{list(LIDAR_FORMATS)}", file=file, line=line, key=f"{k}.lidar_format") from None
         if "T_ego_lidar" in rec:
             _matrix(rec["T_ego_lidar"], 4, file=file, line=line, key=f"{k}.T_ego_lidar")
         if "rel_pose" in rec:  # absent: placed by ICP; null is refused by the segmenter, so here too
@@ -293,8 +307,15 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOR = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
 
 
+def _is_png(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(8) == _PNG_SIGNATURE
+
+
 def png_header(path: Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding it."""
+    if path.exists() and not path.is_file():  # opening a FIFO named like a query waited forever (validate hung)
+        raise DatasetError("not a regular file (a folder, a FIFO or a device), not a PNG", file=path)
     with open(path, "rb") as f:
         head = f.read(26)
     if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
@@ -391,7 +412,7 @@ class Dataset:
             raise DatasetError("must be a JSON object", file=path)
         if d.get("format") != FORMAT_NAME:
             raise DatasetError(f"must be {FORMAT_NAME!r}, got {d.get('format')!r}", file=path, key="format")
-        if d.get("version") != FORMAT_VERSION:
+        if isinstance(d.get("version"), bool) or d.get("version") != FORMAT_VERSION:  # true == 1 in Python
             raise DatasetError(f"unsupported format version {d.get('version')!r} (this reader knows "
                                f"version {FORMAT_VERSION})", file=path, key="version")
         classes = d.get("classes")
@@ -399,6 +420,11 @@ class Dataset:
                 or not all(isinstance(c, str) and c for c in classes) or len(set(classes)) != len(classes)):
             raise DatasetError(f"must be a list of 1-8 distinct class names, got {classes!r}", file=path,
                                key="classes")
+        if "grid_cells" not in d and d.get("cell_m") is None:
+            # a default would score top-1x1 / top-3x3 on a grid the dataset's author never chose
+            raise DatasetError("missing required key (or cell_m, cells of a fixed edge in metres): the search "
+                               "window is cut into grid_cells x grid_cells cells (the paper: 10)", file=path,
+                               key="grid_cells")
         cells = d.get("grid_cells", 10)
         if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
             raise DatasetError(f"must be a positive integer, got {cells!r}", file=path, key="grid_cells")
@@ -552,6 +578,11 @@ class Dataset:
             import cv2
 
             vp = self.resolve(valid_rel, key=key + "_valid", line=sample.line)
+            if vp.is_file() and _is_png(vp):
+                w, h = png_header(vp)[:2]  # the size before decoding (a 30000 x 30000 mask: 900 MB)
+                if (h, w) != frame.shape:
+                    raise DatasetError(f"validity mask shape {(h, w)} != query shape {frame.shape}",
+                                       file=samples_path, line=sample.line, key=key + "_valid")
             img = cv2.imread(str(vp), cv2.IMREAD_UNCHANGED) if vp.is_file() else None
             if img is None:
                 raise DatasetError(f"validity mask not found or unreadable: {vp}", file=samples_path,
@@ -751,7 +782,10 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     for m, (e, n) in bad_maps.items():
         errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
     summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
-               "classes": list(ds.classes), "grid_cells": ds.header.grid_cells, "optional_fields": present,
+               "classes": list(ds.classes),
+               # a header with cell_m cuts each window into cells of that edge: no grid_cells then
+               "grid_cells": ds.header.grid_cells if ds.header.cell_m is None else None,
+               "cell_m": ds.header.cell_m, "optional_fields": present,
                "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)},
                "warnings": warnings}
     return ds, errors, summary
@@ -819,9 +853,12 @@ class DatasetWriter:
     @staticmethod
     def check_target(root: str | Path, *, overwrite: bool = False) -> None:
         """Refuse a folder holding a dataset (unless ``overwrite``) and a non-empty folder holding
-        none: maps/, queries/ and the builders' pictures would land among (and over) its files."""
+        none, also with ``overwrite`` (which replaces a dataset, not someone's folder): maps/,
+        queries/ and the builders' pictures would land among (and over) its files."""
         root = Path(root)
-        if overwrite or not root.is_dir():
+        if not root.is_dir():
+            return
+        if overwrite and any((root / n).exists() for n in ("samples.jsonl", PARTIAL_SAMPLES, "dataset.json")):
             return
         if (root / "samples.jsonl").exists():
             raise FileExistsError(f"{root} already holds a dataset; replace it with --overwrite (overwrite=True)")
@@ -831,7 +868,8 @@ class DatasetWriter:
         entries = sorted(p.name for p in root.iterdir())
         if entries:
             raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "
-                                  "use a new or empty folder")
+                                  "use a new or empty folder" + (" (--overwrite replaces a dataset only)"
+                                                                 if overwrite else ""))
 
     def add_map(self, name: str, raster: MapRaster) -> str:
         """Write maps/<name>.png + sidecar; returns the relative path to use in samples."""

@@ -385,8 +385,11 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         default_label, config = resolve(None)
         label = label or default_label
-    label = label or "custom"
+    if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
+        raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
+                          f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
+    label = label or _preset_named(cfg) or "custom"
     from .mapindex import supports_map_index
 
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
@@ -395,6 +398,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
+    check_limits()  # a bad limit in the environment: one error here, not every sample's
     out = Path(out)
     ds = Dataset(dataset_dir, allow_outside=allow_outside_paths)
     samples = ds.samples[:limit] if limit is not None else list(ds.samples)
@@ -507,16 +511,45 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                    segmenters=segmenters, notes=tuple(notes), errors=len(errors), samples=len(samples))
 
 
+def _preset_named(cfg: Mapping) -> str | None:
+    """The name of the built-in preset whose resolved config ``cfg`` is (bc.preset("accurate") passed
+    as the config was recorded, reported and compared as "custom"), or None."""
+    from .presets import PRESETS, resolve
+
+    for name in PRESETS:
+        try:
+            if resolve(name)[1] == cfg:
+                return name
+        except ConfigError:  # a preset whose extra is missing (learned without torch)
+            continue
+    return None
+
+
+def check_limits() -> None:
+    """Raise :class:`InputError` naming the variable when ``$BEVCLASSIC_INDEX_CACHE_MAX_GB``,
+    ``$BEVCLASSIC_MAX_POINTS`` or ``$BEVCLASSIC_MAX_RASTER_MB`` holds no valid limit. They are read
+    inside each sample's work, where a bad value became every sample's error row (a run of misses)."""
+    from .lidar.io import max_points
+    from .mapindex import cache_max_bytes
+    from .raster import max_raster_mb
+
+    cache_max_bytes()
+    max_points()
+    max_raster_mb()
+
+
 def _unusable_index_cache(ds: Dataset) -> str:
     """Why the map index cache folder cannot be written ("" when it can): BEVCLASSIC_INDEX_CACHE
     naming a file, a read-only dataset folder."""
-    from ._io import nearest_existing
+    from ._io import dangling_link, nearest_existing
     from .mapindex import cache_dir
 
     folder = cache_dir(ds.root)
     base = nearest_existing(folder)
     if folder.exists() and not folder.is_dir():
         why = "it is a file"
+    elif dangling_link(folder):  # mkdir fails: every run built the index again, without a word
+        why = dangling_link(folder)
     elif not base.is_dir():
         why = f"{base} is a file"
     elif not os.access(base, os.W_OK | os.X_OK):

@@ -159,6 +159,9 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
         if not isinstance(out[-1], dict):
             raise InputError(f"must be a JSON object, got {type(out[-1]).__name__}", file=p)
     _check_metrics(out[0], folder / "metrics.json")
+    if not isinstance(out[1].get("localizer", {}), dict):  # {"localizer": 5}: an AttributeError traceback
+        raise InputError(f"must be an object of localizer options, got {out[1]['localizer']!r:.40}",
+                         file=folder / "config.json", key="localizer")
     return out[0], out[1]
 
 
@@ -176,6 +179,10 @@ def _check_metrics(m: dict, path: Path) -> None:
     def missing(key: str):
         return InputError("missing, or not what eval writes", file=path, key=key)
 
+    def number(value, key: str) -> None:  # a hand-edited "x" was a ValueError traceback in the table
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise InputError(f"must be a number (or null), got {value!r:.40}", file=path, key=key)
+
     splits = m.get("splits")
     if not isinstance(splits, dict):
         raise missing("splits")
@@ -189,6 +196,24 @@ def _check_metrics(m: dict, path: Path) -> None:
             for k in sub or ():
                 if not isinstance(s[key], dict) or k not in s[key]:
                     raise missing(f"splits.{split}.{key}.{k}")
+                number(s[key][k], f"splits.{split}.{key}.{k}")
+            if not sub:
+                number(s[key], f"splits.{split}.{key}")
+        it = s.get("integrity")
+        if it:
+            at = it.get("at") if isinstance(it, dict) else None
+            if not isinstance(at, dict) or not isinstance(at.get("0.9"), dict):
+                raise missing(f"splits.{split}.integrity.at.0.9")
+            for key, v in (("ece", it.get("ece")), ("sure_and_wrong", it.get("sure_and_wrong")),
+                           ("at.0.9.coverage", at["0.9"].get("coverage")),
+                           ("at.0.9.precision", at["0.9"].get("precision"))):
+                number(v, f"splits.{split}.integrity.{key}")
+    timing = m.get("timing")
+    if timing is not None:
+        number(timing.get("mean_cpu_ms") if isinstance(timing, dict) else timing, "timing.mean_cpu_ms")
+    frames = m.get("frames_used")
+    if frames is not None and (not isinstance(frames, dict) or not all(str(k).isdigit() for k in frames)):
+        raise InputError("must map frame counts (\"1\", \"2\", ...) to sample counts", file=path, key="frames_used")
 
 
 def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:

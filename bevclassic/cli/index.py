@@ -63,6 +63,12 @@ def run(args) -> int:
             print(f"bevclassic index: error: --out {folder} is a file; a dataset's indexes go into a folder",
                   file=sys.stderr)
             return 2
+        from .._io import dangling_link
+
+        if dangling_link(folder):  # was "File exists: FOLDER" from the save, after the build
+            print(f"bevclassic index: error: the index folder cannot be created: {dangling_link(folder)}",
+                  file=sys.stderr)
+            return 2
         jobs = [(m, ds.path(m), MI.cache_file(folder, m, MI.index_key(ds.path(m), ds.classes, retriever)))
                 for m in dict.fromkeys(s.map for s in ds)]
         load = lambda m: ds.load_map(m)  # noqa: E731
@@ -75,6 +81,13 @@ def run(args) -> int:
         if Path(args.out).is_dir() or args.out.endswith(("/", "\\")):  # Path() drops a trailing '/'
             print(f"bevclassic index: error: --out {args.out} is a folder; a single map's index is a file "
                   f"(e.g. --out {Path(args.out) / (target.stem + '.npz')})", file=sys.stderr)
+            return 2
+        from .._io import check_out_file
+
+        try:  # before the build: a folder that cannot be made (a dangling symlink) failed after it
+            check_out_file(args.out)
+        except InputError as e:
+            print(f"bevclassic index: error: {e}", file=sys.stderr)
             return 2
         from ..raster import CLASSES
 
@@ -130,6 +143,11 @@ def _prune(args) -> int:
     else:
         print(f"bevclassic index: error: --prune needs a dataset or a cache folder, got {target}", file=sys.stderr)
         return 2
+    if args.out and not folder.is_dir():  # a typo listed "0 index file(s)" as if the cache were empty
+        what = "is a file" if folder.exists() else "does not exist"
+        print(f"bevclassic index: error: --prune --out {folder} {what}; it names the cache folder to prune",
+              file=sys.stderr)
+        return 2
     cap = MI.cache_max_bytes()
     for gone in MI.prune_cache(folder, max_bytes=cap):
         print(f"removed {gone.name}")
@@ -137,7 +155,8 @@ def _prune(args) -> int:
     for path, size, mtime in reversed(entries):  # most recently used first
         print(f"{size / 1e6:10.1f} MB  {time.strftime('%Y-%m-%d %H:%M', time.localtime(mtime))}  {path.name}")
     total = sum(size for _, size, _ in entries)
-    print(f"{len(entries)} index file(s), {total / 1e9:.2f} GB (cap {cap / 1e9:g} GB)  {folder}")
+    there = "" if folder.is_dir() else " (no such folder: nothing cached yet)"
+    print(f"{len(entries)} index file(s), {total / 1e9:.2f} GB (cap {cap / 1e9:g} GB)  {folder}{there}")
     return 0
 
 

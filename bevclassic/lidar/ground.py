@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import option
 from ..geometry import MapFrame, grid_steps
 
 __all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "fit_surface", "cell_percentile"]
@@ -30,11 +31,11 @@ class GroundConfig:
     plane_radius_m: float = 25.0
     #: RANSAC inlier distance, metres
     plane_distance_m: float = 0.15
-    plane_iterations: int = 150
+    plane_iterations: int = option(150, ge=1)
     #: cell size of the ground height surface, metres
     cell_m: float = 2.0
     #: half-size of the square the surface covers, metres
-    extent_m: float = 75.0
+    extent_m: float = option(75.0, gt=0)
     #: points farther than this from the coarse plane never seed the surface, metres
     band_m: float = 2.5
     #: percentile of the near-plane points that estimates the ground in each cell
@@ -299,8 +300,8 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
     if cfg.max_slope > 0 and np.any(have):
         reachable = _reachable(low_res, have, n, origin, cfg, origin_xy)
         have &= reachable
-    if not np.any(have):
-        height = np.zeros((n, n))
+    if not np.any(have):  # no cell with ground returns (every point beyond extent_m): a flat plane, no support
+        height, keep = np.zeros((n, n)), np.zeros((n, n), bool)
     else:
         vals = np.where(have, low_res, 0.0)
         keep = have.copy()

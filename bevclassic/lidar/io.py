@@ -16,7 +16,8 @@ Formats (``sensors.lidar_format``):
 
 Bad input (missing file, empty cloud, a file whose size is not a whole number of
 records, a ``.bin`` whose values do not fit its format, e.g. nuScenes records read as KITTI,
-a truncated ``.pcd``/``.ply``, a cloud of NaNs) raises :class:`~bevclassic.errors.InputError` naming the file.
+a truncated ``.pcd``/``.ply``, a cloud of NaNs, a cloud mostly more than 500 m from the sensor: millimetres
+or a world frame) raises :class:`~bevclassic.errors.InputError` naming the file.
 So does a file that holds, or whose header promises, more than :func:`max_points` points
 (``$BEVCLASSIC_MAX_POINTS``, default 50 million), said before any memory is allocated for them.
 """
@@ -246,10 +247,12 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
         raise InputError(f"cannot read as {fmt}: {exc}", file=path) from exc
     cloud = _clean(path, xyz, inten, ring, min_points)
     if T is not None:
+        from ..geometry import rigid_transform_problem
+
+        problem = rigid_transform_problem(T)
+        if problem:
+            raise InputError(f"T_ego_lidar {problem}", file=path, key="T_ego_lidar")
         T = np.asarray(T, float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise InputError(f"T_ego_lidar must be a finite 4x4 matrix, got shape {T.shape}",
-                             file=path, key="T_ego_lidar")
         cloud = cloud.transformed(T)
     return cloud
 
@@ -272,6 +275,11 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
                          f"dropped); at least {min_points} are needed", file=path)
+    far = np.abs(xyz[finite]).max(axis=1) > _MAX_COORD_M
+    if far.mean() > 0.5:  # no sweep is mostly beyond any lidar's range: another unit or a world frame
+        raise InputError(f"{int(far.sum())} of {int(finite.sum())} points lie more than {_MAX_COORD_M:g} m from the "
+                         f"sensor (e.g. {xyz[finite][far][0].round(1).tolist()}): millimetres, or a map / world "
+                         f"frame? A sweep is read in metres in its sensor (or ego) frame", file=path)
     return PointCloud(xyz[finite].astype(np.float32),
                       None if inten is None else inten[finite].astype(np.float32),
                       None if ring is None else np.asarray(ring).reshape(-1)[finite], n_drop)
@@ -344,7 +352,22 @@ def _check_array(shape: tuple, path, field: str) -> None:
     _check_points(n, path, field, values=int(np.prod(shape, dtype=object)))
 
 
+#: first bytes of an .npy file and of a zip archive (.npz): np.load takes anything else for a pickle
+#: and says "contains pickled (object) data ... load it unsafely", the wrong advice for a wrong --format
+_NPY_MAGIC, _ZIP_MAGIC = b"\x93NUMPY", (b"PK\x03\x04", b"PK\x05\x06")
+
+
+def _check_magic(path: Path, fmt: str) -> None:
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if head[:4] in _ZIP_MAGIC or fmt == "npy" and head == _NPY_MAGIC:  # a zip as .npy: said by _read_npy
+        return
+    what = "NumPy .npy file (no \\x93NUMPY header)" if fmt == "npy" else ".npz archive (not a zip file)"
+    raise InputError(f"not a {what}: wrong --format / lidar_format?", file=path, key="lidar_format")
+
+
 def _read_npy(path: Path, fmt: str):
+    _check_magic(path, fmt)
     # mmap: the header's shape is checked before the data is read (then read from the map)
     arr = np.load(path, mmap_mode="r", allow_pickle=False)
     if not isinstance(arr, np.ndarray):  # np.load opens a zip whatever its name
@@ -363,6 +386,7 @@ def _npz_shape(z, name: str) -> tuple:
 
 
 def _read_npz(path: Path, fmt: str):
+    _check_magic(path, fmt)
     with np.load(path, allow_pickle=False) as z:
         keys = set(z.files)
         for name in ("xyz", "intensity", "laser_number", "ring", "points"):
