@@ -36,7 +36,7 @@ from .raster import MapRaster
 
 __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "load_index", "build_index",
            "cache_dir", "MapIndexStore", "prune_cache", "cache_entries", "cache_max_bytes", "CACHE_MAX_ENV",
-           "DEFAULT_CACHE_MAX_GB", "touch"]
+           "DEFAULT_CACHE_MAX_GB", "touch", "index_lock"]
 
 #: bump whenever the arrays an index holds, or how they are computed, change
 INDEX_VERSION = 4
@@ -230,7 +230,7 @@ CACHE_MAX_ENV = "BEVCLASSIC_INDEX_CACHE_MAX_GB"
 #: default cap: some 15 indexes of 25 km^2 cities (1.3 GB each) or a thousand 500 m crops (17 MB);
 #: without a cap every change of configuration or INDEX_VERSION left its files behind for good
 DEFAULT_CACHE_MAX_GB = 20.0
-#: the names cache_file gives, its temp files (save_index's mkstemp) and its locks (_build_lock)
+#: the names cache_file gives, its temp files (save_index's mkstemp) and its locks (index_lock)
 _CACHE_NAME = re.compile(r".+-[0-9a-f]{20}\.npz")
 _TEMP_NAME = re.compile(r"(.+-[0-9a-f]{20}\.npz)\.[^.]+\.tmp")
 _LOCK_NAME = re.compile(r"(.+-[0-9a-f]{20}\.npz)\.lock")
@@ -304,39 +304,6 @@ def _open_lock(path: Path):
     return os.fdopen(fd, "a")
 
 
-class _try_lock:
-    """The build lock of an index taken without waiting (``held``: False when another process
-    holds it, i.e. builds or saves that index now; True also where ``fcntl`` is missing)."""
-
-    def __init__(self, index_path: Path):
-        self.path = Path(str(index_path) + ".lock")
-        self.fh = None
-        self.held = False
-
-    def __enter__(self):
-        try:
-            import fcntl
-        except ImportError:
-            self.held = True
-            return self
-        try:
-            self.fh = _open_lock(self.path)
-            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            self.held = True
-        except OSError:  # BlockingIOError: in use; else the folder cannot be written
-            self.held = False
-        return self
-
-    def remove(self) -> None:
-        """Remove the lock file while holding it (a process that waits on the removed file
-        checks, once it has it, that it is still the file at that path: _build_lock)."""
-        self.path.unlink(missing_ok=True)
-
-    def __exit__(self, *exc):
-        if self.fh is not None:
-            self.fh.close()
-
-
 def prune_cache(folder: str | Path, *, keep=(), max_bytes: float | None = None) -> list[Path]:
     """Remove the least recently used index files of ``folder`` until the rest hold at most
     ``max_bytes`` (default :func:`cache_max_bytes`); return the removed ones.
@@ -363,7 +330,7 @@ def prune_cache(folder: str | Path, *, keep=(), max_bytes: float | None = None) 
             break
         if path.resolve() in keep:
             continue
-        with _try_lock(path) as lock:
+        with index_lock(path, wait=False) as lock:
             if not lock.held:
                 continue
             try:
@@ -393,12 +360,12 @@ def prune_cache(folder: str | Path, *, keep=(), max_bytes: float | None = None) 
         lock_of, temp_of = _LOCK_NAME.fullmatch(name), _TEMP_NAME.fullmatch(name)
         try:
             if lock_of and not (folder / lock_of.group(1)).exists() and p.stat().st_size == 0:
-                with _try_lock(folder / lock_of.group(1)) as lock:
+                with index_lock(folder / lock_of.group(1), wait=False) as lock:
                     if lock.held and not (folder / lock_of.group(1)).exists():
                         lock.remove()
             elif temp_of and now - p.stat().st_mtime > _STALE_TEMP_S and (
                     p.stat().st_size == 0 or is_index_file(p)):
-                with _try_lock(folder / temp_of.group(1)) as lock:
+                with index_lock(folder / temp_of.group(1), wait=False) as lock:
                     if lock.held:
                         p.unlink(missing_ok=True)
                         removed.append(p)
@@ -478,12 +445,15 @@ class MapIndexStore:
         path = cache_file(folder, map_rel, key)
         index = None
         if path.is_file():
-            try:
-                index, _ = load_index(path, _index_class(retriever), key=key)
-                self.last = "loaded"
-                touch(path)  # used: the last file prune_cache removes
-            except InputError:
-                index = None  # stale or corrupt: rebuilt and replaced below
+            # shared: a pruner in another process does not remove the file while it is read (once
+            # read, its arrays are mapped and its removal harmless)
+            with index_lock(path, exclusive=False):
+                try:
+                    index, _ = load_index(path, _index_class(retriever), key=key)
+                    self.last = "loaded"
+                    touch(path)  # used: the last file prune_cache removes
+                except InputError:
+                    index = None  # stale or corrupt: rebuilt and replaced below
         built = None
         if index is None and one_sample_map(self._uses(dataset), map_rel):
             # a crop per sample (the nuScenes builder's default): each map is indexed once per run and
@@ -495,7 +465,7 @@ class MapIndexStore:
             if built.nbytes <= UNSAVED_MAX_BYTES:
                 index, self.last = built, "built-unsaved"
         if index is None:
-            with _build_lock(path):
+            with index_lock(path):
                 try:  # another process may have built it while this one waited
                     index, _ = load_index(path, _index_class(retriever), key=key)
                     self.last = "loaded"
@@ -515,39 +485,64 @@ class MapIndexStore:
         return index
 
 
-class _build_lock:
-    """An exclusive lock beside ``path`` while one process builds it (others wait, then load);
-    no lock where the folder cannot be written or ``fcntl`` is missing."""
+class index_lock:
+    """The lock beside index file ``path`` (``path.lock``): exclusive while one process builds and
+    saves the index, shared while one loads it, so that :func:`prune_cache` (exclusive, without
+    waiting) removes neither. ``wait=False`` takes it only if free (``held`` says whether it
+    was). Held only on the file at that path: :func:`prune_cache` removes lock files while it
+    holds them, so a lock taken on a file no longer there is dropped (and with ``wait`` taken
+    again on the new one). Where the folder cannot be written or ``fcntl`` is missing there is no
+    lock: where the folder cannot be written ``held`` is False (a build goes ahead unlocked, a pruner
+    leaves the file alone), where ``fcntl`` is missing True (nothing can be locked)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, *, exclusive: bool = True, wait: bool = True):
         self.path = Path(str(path) + ".lock")
+        self.exclusive, self.wait = exclusive, wait
         self.fh = None
+        self.held = False
 
     def __enter__(self):
         try:
             import fcntl
-
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except ImportError:  # no file locks here (Windows): the caller goes ahead as if it held it
+            self.held = True
+            return self
+        mode = (fcntl.LOCK_EX if self.exclusive else fcntl.LOCK_SH) | (0 if self.wait else fcntl.LOCK_NB)
+        try:
+            if self.wait and self.exclusive:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
             while True:
                 self.fh = _open_lock(self.path)
-                fcntl.flock(self.fh, fcntl.LOCK_EX)
-                # prune_cache removes a lock file while holding it: a lock taken on a file that is
-                # no longer at this path would let a second builder lock a new one; take that one
+                try:
+                    fcntl.flock(self.fh, mode)
+                except BlockingIOError:  # without wait: another process holds it
+                    break
                 try:
                     if os.fstat(self.fh.fileno()).st_ino == os.stat(self.path).st_ino:
-                        break
+                        self.held = True
+                        return self
                 except FileNotFoundError:
                     pass
+                if not self.wait:
+                    break
                 self.fh.close()
-        except (ImportError, OSError):
-            if self.fh is not None:
-                self.fh.close()
-            self.fh = None
+        except OSError:  # the folder cannot be written, or a FIFO / folder named like the lock
+            pass
+        if self.fh is not None:
+            self.fh.close()
+        self.fh = None
         return self
+
+    def remove(self) -> None:
+        """Remove the lock file while holding it (a process waiting on it then takes the new one)."""
+        if self.held:
+            self.path.unlink(missing_ok=True)
 
     def __exit__(self, *exc):
         if self.fh is not None:
             self.fh.close()  # closing releases the lock
+        self.fh = None
+        self.held = False
 
 
 def _index_class(retriever):

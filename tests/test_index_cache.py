@@ -4,6 +4,7 @@ an explicitly named index stay."""
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import time
 
 import numpy as np
@@ -80,7 +81,7 @@ def test_prune_removes_the_least_recently_used_and_keeps_the_saved_and_foreign_f
 def test_a_file_being_built_is_not_removed(tmp_path, index):
     folder = tmp_path / "cache"
     files = _fill(folder, index, 3)
-    with MI._build_lock(files[0]):  # another builder holds the oldest file's lock
+    with MI.index_lock(files[0]):  # another builder holds the oldest file's lock
         removed = MI.prune_cache(folder, max_bytes=0)
     assert removed == [files[1], files[2]]
     assert files[0].exists()
@@ -191,11 +192,11 @@ def test_a_builder_waiting_on_a_removed_lock_file_locks_the_new_one(tmp_path):
 
     path = tmp_path / "town-0123456789abcdef0123.npz"
     got = {}
-    pruner = MI._try_lock(path).__enter__()
+    pruner = MI.index_lock(path, wait=False).__enter__()
     assert pruner.held
 
     def build():
-        with MI._build_lock(path) as lock:
+        with MI.index_lock(path) as lock:
             got["ino"] = os.fstat(lock.fh.fileno()).st_ino
             got["path_ino"] = os.stat(lock.path).st_ino
 
@@ -218,3 +219,92 @@ def test_eval_says_a_bad_limit_once_before_it_starts(tmp_path, town, monkeypatch
     err = capsys.readouterr().err
     assert f"bevclassic eval: error: key '{var}'" in err and "'-3'" in err, err
     assert not (tmp_path / "run" / "predictions.jsonl").exists()
+
+
+def test_a_file_being_loaded_is_not_removed(tmp_path, index):
+    """MapIndexStore reads a cached file under the shared lock: a pruner elsewhere skips it (the
+    load reopens and maps the file by name; removed midway, it was rebuilt: minutes for a city)."""
+    folder = tmp_path / "cache"
+    files = _fill(folder, index, 3)
+    with MI.index_lock(files[0], exclusive=False) as reader:
+        assert reader.held
+        assert MI.prune_cache(folder, max_bytes=0) == [files[1], files[2]]
+    assert files[0].exists()
+    assert MI.prune_cache(folder, max_bytes=0) == [files[0]]  # once read, it may go
+
+
+def test_the_store_loads_a_cached_index_under_the_shared_lock(tmp_path, town, monkeypatch):
+    ds = _dataset(tmp_path / "ds", town)
+    folder = tmp_path / "cache"
+    r = PyramidRetriever()
+    MI.MapIndexStore(folder).get(ds, "maps/town.png", r)  # built and saved
+    (path,) = [e[0] for e in MI.cache_entries(folder)]
+    loaded = MI.load_index
+    pruned = []
+
+    def load_while_another_process_prunes(*a, **k):
+        pruned.extend(MI.prune_cache(folder, max_bytes=0))  # a pruner elsewhere, mid-load
+        return loaded(*a, **k)
+
+    monkeypatch.setattr(MI, "load_index", load_while_another_process_prunes)
+    store = MI.MapIndexStore(folder)
+    store.get(ds, "maps/town.png", r)
+    assert store.last == "loaded" and pruned == [] and path.exists()
+
+
+def test_a_lock_taken_on_a_lock_file_removed_meanwhile_is_not_held(tmp_path, monkeypatch):
+    """Between opening a lock file and locking it, another pruner may remove that file (and a
+    builder create a new one): a lock on the old file locks nothing anyone else sees."""
+    path = tmp_path / "town-0123456789abcdef0123.npz"
+    lock_file = tmp_path / (path.name + ".lock")
+    lock_file.touch()
+    opened = MI._open_lock
+    calls = []
+
+    def open_then_replaced(p):
+        fh = opened(p)
+        if not calls:  # the first open only: the file is replaced right after it
+            lock_file.unlink()
+            lock_file.touch()
+        calls.append(p)
+        return fh
+
+    monkeypatch.setattr(MI, "_open_lock", open_then_replaced)
+    with MI.index_lock(path, wait=False) as pruner:
+        assert not pruner.held and pruner.fh is None
+    calls.clear()
+    with MI.index_lock(path) as builder:  # waiting: it takes the file now at the path
+        assert builder.held and len(calls) == 2
+        assert os.fstat(builder.fh.fileno()).st_ino == os.stat(lock_file).st_ino
+        with MI.index_lock(path, wait=False) as other:
+            assert not other.held  # and it excludes the others
+
+
+def test_a_file_used_after_the_pruner_listed_it_is_kept(tmp_path, index, monkeypatch):
+    folder = tmp_path / "cache"
+    files = _fill(folder, index, 2)
+    listed = MI.cache_entries(folder)
+    MI.touch(files[0])  # loaded by another process after the listing
+    monkeypatch.setattr(MI, "cache_entries", lambda f: listed)
+    assert MI.prune_cache(folder, max_bytes=0) == [files[1]]
+    assert files[0].exists()
+
+
+def test_cli_index_loads_what_another_process_built_while_it_waited(tmp_path, town, monkeypatch, capsys):
+    ds = _dataset(tmp_path / "ds", town)
+    cache = tmp_path / "cache"
+    real_lock = MI.index_lock
+    built = []
+
+    class other_process_builds_first(real_lock):
+        def __enter__(self):
+            out = Path(str(self.path)[:-len(".lock")])
+            r = PyramidRetriever()
+            key = MI.index_key(ds.path("maps/town.png"), ds.classes, r)
+            MI.save_index(out, r.prepare_map(town), key)
+            return super().__enter__()
+
+    monkeypatch.setattr(MI, "index_lock", other_process_builds_first)
+    monkeypatch.setattr(MI, "build_index", lambda *a, **k: built.append(1) or pytest.fail("built twice"))
+    assert main(["index", str(ds.root), "--out", str(cache)]) == 0
+    assert "built meanwhile by another process" in capsys.readouterr().out and not built

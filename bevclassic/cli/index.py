@@ -120,9 +120,19 @@ def run(args) -> int:
         else:
             # the lock an eval's MapIndexStore takes: it waits and loads this file, and pruning in
             # another process leaves a file alone while it is built and saved
-            with MI._build_lock(out):
-                index = MI.build_index(retriever, load(name))
-                MI.save_index(out, index, key)
+            with MI.index_lock(out):
+                index = None
+                if not args.force:  # an eval (or another index run) may have built it while this one waited
+                    try:
+                        index, _ = MI.load_index(out, retriever.map_index_class, key=key)
+                    except InputError:
+                        index = None
+                if index is None:
+                    index = MI.build_index(retriever, load(name))
+                    MI.save_index(out, index, key)
+                else:
+                    print(f"{name}: built meanwhile by another process  {out}")
+                    continue
             for gone in MI.prune_cache(folder, keep=cached, max_bytes=cap):
                 print(f"pruned {gone.name} (cache above {cap / 1e9:g} GB)", file=sys.stderr)
         print(f"{name}: built in {time.perf_counter() - t0:.1f} s, {index.nbytes / 1e6:.0f} MB  {out}")
