@@ -354,6 +354,13 @@ def test_a_lidar_history_entry_whose_format_cannot_be_told_is_a_validate_error(t
     ("aligner", "orb", "min_inliers", "in [3, inf)", 3),
     ("aligner", "ecc", "iterations", "in [1, inf)", 1),
     ("aligner", "ecc", "gauss_filter", "in [1, inf)", 1),
+    ("retriever", "correlation", "radius_m", "in (0, inf)", 10.0),
+    ("retriever", "descriptors", "radius_m", "in (0, inf)", 10.0),
+    ("retriever", "pyramid", "radius_m", "in (0, inf)", 10.0),
+    ("retriever", "pyramid", "max_pairs", "in [1, inf)", 1),
+    ("retriever", "pyramid", "place_stride_m", "in (0, inf)", 0.5),
+    ("retriever", "pyramid", "place_candidates", "in [1, inf)", 1),
+    ("retriever", "pyramid", "place_separation_m", "in (0, inf)", 0.5),
 ])
 def test_plugins_lists_the_range_the_option_is_checked_against(capsys, kind, name, key, listed, lowest):
     """plugins said "in [0, inf)" for these, and 0 was refused ("must be positive", ">= 3", ...); the lidar

@@ -126,7 +126,7 @@ class CorrelationRetriever:
         #: Gaussian softening of boundary channels, metres
         edge_sigma_m: float = 1.5
         #: disc of the query that is correlated, metres (the query's half extent)
-        radius_m: float = 50.0
+        radius_m: float = option(50.0, gt=0.0)
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: marking-only channels are correlated within the query's farthest observed
@@ -146,8 +146,8 @@ class CorrelationRetriever:
 
         def __post_init__(self):
             check_options(self, "retriever[correlation]")  # the option() ranges also for Config(...) built directly
-            if not (self.resolution > 0 and self.radius_m > 0):
-                raise ValueError("resolution and radius_m must be positive")
+            if not self.resolution > 0:
+                raise ValueError("resolution must be positive")
             for name in ("max_candidates", "headings_per_candidate", "rotation_chunk", "supersample"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")

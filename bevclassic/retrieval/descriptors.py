@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 import scipy.fft as sfft
 
+from ..config import check_options, option
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -141,11 +142,11 @@ class DescriptorRetriever:
     class Config:
         #: "dense": every position on a stride_m lattice; "cells": the cell centres only
         mode: Literal["dense", "cells"] = "dense"
-        resolution: float = 2.0
-        stride_m: float = 4.0
-        rings: int = 6
-        harmonics: int = 3
-        radius_m: float = 48.0
+        resolution: float = option(2.0, gt=0.0)
+        stride_m: float = option(4.0, gt=0.0)
+        rings: int = option(6, ge=1)
+        harmonics: int = option(3, ge=0)
+        radius_m: float = option(48.0, gt=0.0)
         channels: dict[str, float] = field(default_factory=default_channels)
         edge_sigma_m: float = 1.0
         #: rings observed less than this fraction are left out of the comparison
@@ -156,11 +157,7 @@ class DescriptorRetriever:
         heading_separation_deg: float = 30.0
 
         def __post_init__(self):
-            for name in ("resolution", "stride_m", "radius_m"):
-                if not getattr(self, name) > 0:
-                    raise ValueError(f"{name} must be positive")
-            if self.rings < 1 or self.harmonics < 0:
-                raise ValueError("rings must be >= 1 and harmonics >= 0")
+            check_options(self, "retriever[descriptors]")  # the option() ranges also for Config(...) built directly
             step = self.stride_m / self.resolution
             if abs(step - round(step)) > 1e-6:
                 raise ValueError(f"stride_m {self.stride_m} must be a multiple of resolution {self.resolution}")

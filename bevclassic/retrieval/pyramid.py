@@ -282,7 +282,7 @@ class PyramidRetriever:
         headings_per_peak: int = 2
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
-        max_pairs: int = 20
+        max_pairs: int = option(20, ge=1)
         #: pairs whose coarse score is below this fraction of the best pair's are not searched:
         #: they are scored at their coarse pose only (which keeps their cells' fine scores,
         #: and so the margin, on the refined scale); 0: every pair is searched. After the place
@@ -310,7 +310,7 @@ class PyramidRetriever:
         #: boundary softening at the coarse level (wide: a 4 m / 10 deg lattice must not
         #: step over the true peak)
         coarse_edge_sigma_m: float = 3.0
-        radius_m: float = 50.0
+        radius_m: float = option(50.0, gt=0.0)
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: floor of the local map spread in the coarse whitening (avoids amplifying noise)
@@ -330,16 +330,16 @@ class PyramidRetriever:
         #: its cost grows with the area and look-alikes outrank the truth more often
         #: (eval/results/city_scale.md)
         place_search_min_km2: float = 4.0
-        place_rings: int = 5
+        place_rings: int = option(5, ge=1)
         place_harmonics: int = 2
-        place_stride_m: float = 8.0
+        place_stride_m: float = option(8.0, gt=0.0)
         #: the ``place_candidates`` places nearest in descriptor space, one per
         #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below).
         #: The rescore reaches ~60 of them and an unsure query's second pass the deeper shortlist's
         #: (``place_second_candidates``), so 500 find what 800 did at 0.94x the time
         #: (eval/results/city_scale_notes.md, "Session 14, lead")
-        place_candidates: int = 500
-        place_separation_m: float = 24.0
+        place_candidates: int = option(500, ge=1)
+        place_separation_m: float = option(24.0, gt=0.0)
         place_search_m: float = 8.0
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
         #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 2000 of a
@@ -414,12 +414,6 @@ class PyramidRetriever:
             described = [s.name for s in F.parse_channels(self.channels, where="retriever[pyramid].channels")]
             self.place_noise = P.resolve_noise(self.place_noise, described)
             P.check_noise(self.place_noise, self.place_rings, self.place_harmonics)
-            for name in ("place_rings", "place_candidates"):
-                if getattr(self, name) < 1:
-                    raise ValueError(f"{name} must be >= 1")
-            for name in ("place_stride_m", "place_separation_m"):
-                if not getattr(self, name) > 0:
-                    raise ValueError(f"{name} must be positive")
             reach = max(self.fine_search_m, self.fine_wide_search_m) if self.fine_wide_pairs > 0 else self.fine_search_m
             for name in ("place_rescore_m", "place_refine_search_m"):
                 if getattr(self, name) > reach:
@@ -429,7 +423,7 @@ class PyramidRetriever:
             if self.place_headings > self.coarse_rotations:
                 raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
                                  f"got {self.place_headings}")
-            for name in ("coarse_resolution", "fine_resolution", "final_resolution", "radius_m", "fine_step_deg",
+            for name in ("coarse_resolution", "fine_resolution", "final_resolution", "fine_step_deg",
                          "final_step_deg"):
                 if not getattr(self, name) > 0:
                     raise ValueError(f"{name} must be positive")
@@ -442,7 +436,7 @@ class PyramidRetriever:
                 if n > MAX_LOCAL_HEADINGS:
                     raise ValueError(f"{span} / {step} sweep {f'{n:.0f}' if n < 1e15 else f'{n:.3g}'} headings per "
                                      f"pair, more than {MAX_LOCAL_HEADINGS}; use a coarser {step}")
-            for name in ("peaks", "headings_per_peak", "max_pairs", "max_candidates", "supersample"):
+            for name in ("peaks", "headings_per_peak", "max_candidates", "supersample"):
                 if getattr(self, name) < 1:
                     raise ValueError(f"{name} must be >= 1")
             for name in ("final_places", "final_places_confident"):
