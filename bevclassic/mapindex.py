@@ -32,6 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .errors import InputError
+from .limits import Limit
 from .raster import MapRaster
 
 __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "load_index", "build_index",
@@ -239,22 +240,26 @@ _LOCK_NAME = re.compile(r"(.+-[0-9a-f]{20}\.npz)\.lock")
 _STALE_TEMP_S = 3600.0
 
 
-def cache_max_bytes() -> float:
-    """The cache cap in bytes: ``$BEVCLASSIC_INDEX_CACHE_MAX_GB`` (GB, 10^9 bytes), else
-    :data:`DEFAULT_CACHE_MAX_GB`. ``inf`` is no cap (nothing is pruned); ``0`` keeps only the
-    files in use (the one just saved, those being built). Anything but a number >= 0 raises
-    :class:`InputError` naming the variable."""
-    value = os.environ.get(CACHE_MAX_ENV)
-    if value is None or value.strip() == "":
-        return DEFAULT_CACHE_MAX_GB * 1e9
+def _cache_gb(value, where: str) -> float:
     try:
         gb = float(value)
     except (TypeError, ValueError):
         gb = float("nan")
     if not gb >= 0:  # NaN too
         raise InputError(f"the map index cache cap must be a number of GB >= 0 (0: keep only the index in use) "
-                         f"or 'inf' (no cap), got {value!r}", key=CACHE_MAX_ENV)
-    return gb * 1e9
+                         f"or 'inf' (no cap), got {value!r}", key=where)
+    return gb
+
+
+_CACHE_LIMIT = Limit(CACHE_MAX_ENV, DEFAULT_CACHE_MAX_GB, _cache_gb)
+
+
+def cache_max_bytes() -> float:
+    """The cache cap in bytes: ``$BEVCLASSIC_INDEX_CACHE_MAX_GB`` (GB, 10^9 bytes), else
+    :data:`DEFAULT_CACHE_MAX_GB`. ``inf`` is no cap (nothing is pruned); ``0`` keeps only the
+    files in use (the one just saved, those being built). Anything but a number >= 0 raises
+    :class:`InputError` naming the variable."""
+    return _CACHE_LIMIT.get() * 1e9
 
 
 def _cached_index(path: Path) -> bool:

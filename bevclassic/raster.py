@@ -8,7 +8,6 @@ validity mask: pixels the sensors did not observe are *unknown*, not "no road".
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -17,6 +16,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
+from .limits import Limit
 
 __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
@@ -44,7 +44,6 @@ RAISE_LIMIT_HINT = f"raise the limit with the environment variable {MAX_RASTER_E
 #: project is under 25 Mpx) and leaves room on an 8-16 GB laptop; a window of 20 km x 20 km at
 #: 0.5 m/px (1.6 Gpx, 18.8 GB measured) is refused before any memory is touched.
 DEFAULT_MAX_RASTER_MB = 2048.0
-_limit_override: float | None = None
 
 
 class RasterTooLargeError(InputError):
@@ -67,19 +66,18 @@ def _valid_limit(v, where: str) -> float:
     return positive_finite(v, what="the raster-size limit (MiB)", key=where)
 
 
+_RASTER_LIMIT = Limit(MAX_RASTER_ENV, DEFAULT_MAX_RASTER_MB, _valid_limit)
+
+
 def set_max_raster_mb(mb: float | None) -> None:
     """Set the raster-size limit of this process in MiB (None: back to the environment/default)."""
-    global _limit_override
-    _limit_override = None if mb is None else _valid_limit(mb, "--max-raster-mb")
+    _RASTER_LIMIT.set(mb, "--max-raster-mb")
 
 
 def max_raster_mb() -> float:
     """The limit in force: :func:`set_max_raster_mb`, else ``$BEVCLASSIC_MAX_RASTER_MB``, else
     :data:`DEFAULT_MAX_RASTER_MB`."""
-    if _limit_override is not None:
-        return _limit_override
-    env = os.environ.get(MAX_RASTER_ENV)
-    return DEFAULT_MAX_RASTER_MB if env in (None, "") else _valid_limit(env, MAX_RASTER_ENV)
+    return _RASTER_LIMIT.get()
 
 
 def check_raster_size(shape: Sequence[int], channels: int = 1, bytes_per_value: float = 1.0, *,

@@ -24,7 +24,6 @@ So does a file that holds, or whose header promises, more than :func:`max_points
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +31,7 @@ import numpy as np
 
 from .._optional import require
 from ..errors import InputError
+from ..limits import Limit
 
 __all__ = ["PointCloud", "read_point_cloud", "guess_format", "LIDAR_FORMATS", "MIN_POINTS", "MAX_POINTS_ENV",
            "DEFAULT_MAX_POINTS", "max_points", "set_max_points"]
@@ -58,7 +58,6 @@ DEFAULT_MAX_POINTS = 50_000_000
 #: values a row of a point array may hold (x, y, z and attributes) before an .npy/.npz array is
 #: refused by its size alone (a (10, 10^9) array has few rows but is no cloud either)
 _MAX_VALUES_PER_POINT = 16
-_max_points_override: int | None = None
 
 
 def _valid_max_points(value, where: str) -> int:
@@ -71,19 +70,18 @@ def _valid_max_points(value, where: str) -> int:
     return int(v)
 
 
+_POINTS_LIMIT = Limit(MAX_POINTS_ENV, DEFAULT_MAX_POINTS, _valid_max_points)
+
+
 def set_max_points(n: int | None) -> None:
     """Set the point-count limit of this process (None: back to the environment/default)."""
-    global _max_points_override
-    _max_points_override = None if n is None else _valid_max_points(n, "max_points")
+    _POINTS_LIMIT.set(n, "max_points")
 
 
 def max_points() -> int:
     """The limit in force: :func:`set_max_points`, else ``$BEVCLASSIC_MAX_POINTS``, else
     :data:`DEFAULT_MAX_POINTS`."""
-    if _max_points_override is not None:
-        return _max_points_override
-    env = os.environ.get(MAX_POINTS_ENV)
-    return DEFAULT_MAX_POINTS if env in (None, "") else _valid_max_points(env, MAX_POINTS_ENV)
+    return _POINTS_LIMIT.get()
 
 
 def _check_points(n: int, path, field: str, *, line: int | None = None, values: int | None = None) -> None:
