@@ -57,6 +57,13 @@ def _whole(text: str, lo: int, what: str) -> int:
     return v
 
 
+def add_allow_outside(p) -> None:
+    """``--allow-outside-paths``: the flag the dataset reader's refusal of such a path names, on
+    every command that opens a dataset."""
+    p.add_argument("--allow-outside-paths", action="store_true",
+                   help="accept sample paths that are absolute or lead outside the dataset folder")
+
+
 def add_verbosity(p, *, quiet: str = "no progress bar, only the results",
                   verbose: str = "more detail as it goes (stderr)") -> None:
     """``--quiet`` / ``--verbose`` (exclusive), the same on every long command."""

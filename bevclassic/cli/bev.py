@@ -42,6 +42,9 @@ def _camera_hooks():
 def add_arguments(p):
     p.add_argument("source", help="a point-cloud file (.pcd.bin, .bin, .npy, .npz, .pcd, .ply, .feather) "
                                   "or a dataset folder (then --id)")
+    from . import add_allow_outside
+
+    add_allow_outside(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--format", default=None,
                    help="lidar format of a file: nuscenes_bin, kitti_bin, npy, npz, pcd, ply, feather "
@@ -105,7 +108,7 @@ def _load_input(args):
         if given:  # they were ignored: the sample's own T_ego_lidar / lidar_format were used without a word
             raise InputError(f"{' and '.join(given)} apply to a point-cloud file; a dataset sample's lidar_format "
                              f"and T_ego_lidar come from its samples.jsonl line", file=src)
-        ds = Dataset(src)
+        ds = Dataset(src, allow_outside=args.allow_outside_paths)
         sample = ds[args.id]
         if not sample.sensors or "lidar" not in sample.sensors:
             raise InputError("sample has no sensors.lidar", file=src / "samples.jsonl", line=sample.line,

@@ -20,8 +20,9 @@ def add_arguments(p):
                    help="run the samples on an existing Dask cluster, e.g. tcp://head:8786 (needs the "
                         "dist extra; --workers is then ignored)")
     p.add_argument("--limit", type=int, default=None, help="only the first N samples")
-    p.add_argument("--allow-outside-paths", action="store_true",
-                   help="accept sample paths that are absolute or lead outside the dataset folder")
+    from . import add_allow_outside
+
+    add_allow_outside(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--json", action="store_true",
                    help="print the results as one JSON object on stdout (nothing else goes to stdout)")

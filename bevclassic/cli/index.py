@@ -20,6 +20,9 @@ from pathlib import Path
 def add_arguments(p):
     p.add_argument("target", metavar="MAP_OR_DATASET",
                    help="a dataset folder, or a base-map PNG with its .json sidecar")
+    from . import add_allow_outside
+
+    add_allow_outside(p)
     p.add_argument("--out", help="dataset: cache folder (default: the one eval reads, "
                                  "<dataset>/.cache/index or $BEVCLASSIC_INDEX_CACHE); map: the .npz file")
     p.add_argument("--preset", default=None, help="preset name or JSON config file whose retriever is indexed")
@@ -57,7 +60,7 @@ def run(args) -> int:
         from ..dataset import Dataset
 
         cap = MI.cache_max_bytes()  # a bad value is said before minutes of building, not after
-        ds = Dataset(target)
+        ds = Dataset(target, allow_outside=args.allow_outside_paths)
         folder = Path(args.out) if args.out else MI.cache_dir(ds.root)
         if folder.exists() and not folder.is_dir():  # said before building (minutes on a city map)
             print(f"bevclassic index: error: --out {folder} is a file; a dataset's indexes go into a folder",

@@ -13,8 +13,9 @@ def add_arguments(p):
     p.add_argument("--preset", default=None, help="preset name or JSON config file; default: fast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (repeatable)")
-    from . import add_verbosity
+    from . import add_allow_outside, add_verbosity
 
+    add_allow_outside(p)
     add_verbosity(p, quiet="print only the ACCEPT/REJECT line", verbose="also every hypothesis and the reason")
 
 
@@ -34,7 +35,7 @@ def run(args) -> int:
     except ConfigError as e:
         print(f"bevclassic localize: error: {e}", file=sys.stderr)
         return 2
-    ds = Dataset(args.dataset)
+    ds = Dataset(args.dataset, allow_outside=args.allow_outside_paths)
     try:
         ds[args.sample_id]
     except KeyError as e:

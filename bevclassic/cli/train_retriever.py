@@ -23,6 +23,9 @@ def add_arguments(p):
     p.add_argument("datasets", nargs="+", metavar="DATASET", help="training dataset folder(s), format v1")
     p.add_argument("--out", required=True, metavar="MODEL", help="model file to write (e.g. model.pt)")
     p.add_argument("--val", metavar="DATASET", help="held-out dataset scored after every epoch")
+    from . import add_allow_outside
+
+    add_allow_outside(p)
     p.add_argument("--epochs", type=int, default=None, help="passes over the training data (default 10)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None, help="peak learning rate (AdamW)")
@@ -99,8 +102,8 @@ def run(args) -> int:
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    train_sets = [Dataset(d) for d in args.datasets]
-    val = Dataset(args.val) if args.val else None
+    train_sets = [Dataset(d, allow_outside=args.allow_outside_paths) for d in args.datasets]
+    val = Dataset(args.val, allow_outside=args.allow_outside_paths) if args.val else None
     progress = None
     if not args.quiet:
         from tqdm import tqdm

@@ -16,8 +16,9 @@ def add_arguments(p):
                    help="check the query sizes against this preset's retriever (default: fast)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override as for eval, e.g. --set retriever.name=correlation")
-    p.add_argument("--allow-outside-paths", action="store_true",
-                   help="accept sample paths that are absolute or lead outside the dataset folder")
+    from . import add_allow_outside
+
+    add_allow_outside(p)
     p.add_argument("--max-errors", type=int, default=50, metavar="N",
                    help="print at most N errors, then their count (default 50; 0: all)")
 
