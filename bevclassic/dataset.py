@@ -375,6 +375,8 @@ class Dataset:
 
     def __init__(self, root: str | Path, *, allow_outside: bool = False):
         self.root = Path(root)
+        if self.root.is_file():  # Dataset("d/dataset.json"), or a samples.jsonl path
+            raise DatasetError(f"is a file; a dataset is its folder ({self.root.parent})", file=self.root)
         if not self.root.is_dir():
             raise DatasetError("dataset folder not found", file=self.root)
         self._root_str = str(self.root)

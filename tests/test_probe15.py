@@ -732,3 +732,78 @@ def test_eval_compare_names_a_hand_edited_value_in_metrics_json(tmp_path, town3,
     (tmp_path / "run" / "config.json").write_text(json.dumps(cfg))
     assert main(["eval-compare", str(tmp_path / "run")]) != 0  # was: AttributeError 'int' ... 'get'
     assert "config.json, key 'localizer': must be an object of localizer options, got 5" in capsys.readouterr().err
+
+
+# --- probe15's found-and-left, fixed by the lead -----------------------------------------------------
+def _tiny_dataset(tmp_path):
+    from bevclassic.dataset import DatasetWriter, Sample
+    from bevclassic.geometry import EgoFrame, Pose2D
+    from bevclassic.raster import render_query
+
+    from test_retrieval import toy_town
+
+    town = toy_town(seed=5, size_m=200.0)
+    with DatasetWriter(tmp_path / "ds", classes=town.classes, grid_cells=4) as w:
+        rel = w.add_map("town", town)
+        pose = Pose2D(101.0, 98.0, 0.7)
+        q, _ = w.write_query("q0", render_query(town, pose, EgoFrame((120, 120), 0.5)))
+        w.add_sample(Sample(id="q0", map=rel, window=(40.0, 40.0, 160.0, 160.0), pose=pose, query=q))
+    return tmp_path / "ds"
+
+
+def test_eval_limit_zero_and_prune_with_build_flags_are_usage_errors(tmp_path, capsys):
+    """eval --limit 0 wrote a report of dashes and exited 0; index --prune ignored --preset / --set /
+    --force without a word (a user might read --prune --preset lidar as 'prune the lidar indexes')."""
+    from bevclassic.cli import main
+
+    ds = _tiny_dataset(tmp_path)
+    assert main(["eval", str(ds), "--out", str(tmp_path / "r"), "--limit", "0", "-q"]) == 2
+    assert "--limit must be >= 1" in capsys.readouterr().err and not (tmp_path / "r").exists()
+    for extra in (["--preset", "lidar"], ["--set", "frames=2"], ["--force"]):
+        assert main(["index", str(ds), "--prune", *extra]) == 2
+        assert f"--prune builds nothing, so {extra[0]}" in capsys.readouterr().err
+    assert main(["index", str(ds), "--prune"]) == 0
+
+
+def test_a_dataset_given_by_its_json_file_says_to_give_the_folder(tmp_path):
+    from bevclassic.dataset import Dataset
+    from bevclassic.errors import DatasetError
+
+    ds = _tiny_dataset(tmp_path)
+    with pytest.raises(DatasetError, match=r"is a file; a dataset is its folder") as e:
+        Dataset(ds / "dataset.json")
+    assert str(ds) in str(e.value)
+
+
+def test_a_truncated_npy_sweep_says_truncated(tmp_path):
+    from bevclassic.lidar.io import read_point_cloud
+
+    a = np.zeros((300, 4), np.float32)
+    np.save(tmp_path / "s.npy", a)
+    data = (tmp_path / "s.npy").read_bytes()
+    (tmp_path / "s.npy").write_bytes(data[:len(data) // 2])
+    with pytest.raises(InputError, match="truncated file") as e:
+        read_point_cloud(tmp_path / "s.npy")
+    assert "s.npy" in str(e.value) and "mmap length" not in str(e.value)
+
+
+def test_av2_ground_height_surface_is_size_checked_before_it_is_read(tmp_path, monkeypatch):
+    from bevclassic.vector import checks
+
+    log = tmp_path / "log"
+    (log / "map").mkdir(parents=True)
+    (log / "map" / "x_Sim2_city.json").write_text(json.dumps({"R": [1, 0, 0, 1], "t": [0, 0], "s": 1.0}))
+    # a header promising 200,000 x 200,000 float32 (160 GB), with no data behind it
+    header = {"descr": "<f4", "fortran_order": False, "shape": (200_000, 200_000)}
+    with open(log / "map" / "x_ground_height_surface____.npy", "wb") as f:
+        np.lib.format.write_array_header_1_0(f, header)
+        f.write(b"\0" * 64)
+    city = np.zeros((10, 3))
+    with pytest.raises(InputError, match="ground-height surface") as e:
+        checks._near_ground_surface(log, city, 0.3)
+    assert "ground_height_surface" in str(e.value)
+    np.save(log / "map" / "x_ground_height_surface____.npy", np.zeros((4, 4, 2), np.float32))
+    with pytest.raises(InputError, match="one 2-D array"):
+        checks._near_ground_surface(log, city, 0.3)
+    np.save(log / "map" / "x_ground_height_surface____.npy", np.zeros((40, 40), np.float32))
+    assert checks._near_ground_surface(log, city, 0.3).shape == (10,)

@@ -58,8 +58,8 @@ def run(args) -> int:
     if args.workers < 1:
         print("bevclassic eval: error: --workers must be >= 1", file=sys.stderr)
         return 2
-    if args.limit is not None and args.limit < 0:
-        print("bevclassic eval: error: --limit must be >= 0", file=sys.stderr)
+    if args.limit is not None and args.limit < 1:  # 0 wrote a report of dashes and said nothing
+        print("bevclassic eval: error: --limit must be >= 1 (leave it out for every sample)", file=sys.stderr)
         return 2
     try:
         if args.scheduler is not None:

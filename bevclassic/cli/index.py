@@ -44,6 +44,15 @@ def run(args) -> int:
     from ..presets import resolve
 
     if args.prune:
+        # --prune builds nothing: a preset, an override or --force would be ignored without a word (and
+        # --prune --preset lidar does not prune only the lidar indexes: a key does not say its preset)
+        given = [flag for flag, v in (("--preset", args.preset), ("--set", args.overrides), ("--force", args.force))
+                 if v]
+        if given:
+            print(f"bevclassic index: error: --prune builds nothing, so {' / '.join(given)} would do nothing; "
+                  "leave them out (it removes the least recently used index files, whatever their config)",
+                  file=sys.stderr)
+            return 2
         return _prune(args)
     try:
         _, config = resolve(args.preset, parse_overrides(args.overrides))

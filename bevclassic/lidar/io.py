@@ -367,7 +367,13 @@ def _check_magic(path: Path, fmt: str) -> None:
 def _read_npy(path: Path, fmt: str):
     _check_magic(path, fmt)
     # mmap: the header's shape is checked before the data is read (then read from the map)
-    arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except ValueError as e:  # numpy: "mmap length is greater than file size"
+        if "mmap length" not in str(e):
+            raise
+        raise InputError("holds fewer bytes than its header's shape asks: a truncated file (copy or download "
+                         "cut short?)", file=path, key="shape") from None
     if not isinstance(arr, np.ndarray):  # np.load opens a zip whatever its name
         arr.close()
         raise InputError("holds an .npz archive, not one array: --format npz?", file=path)
@@ -375,12 +381,19 @@ def _read_npy(path: Path, fmt: str):
     return _columns(np.asarray(arr), path)
 
 
+def npy_header_shape(f) -> tuple:
+    """The shape an .npy file (an open binary file at its start) declares, from its header alone:
+    checked before the data is read or mapped (mapping a truncated file raises, reading a huge one
+    allocates it). ValueError: not an .npy header."""
+    version = np.lib.format.read_magic(f)
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    return read(f)[0]
+
+
 def _npz_shape(z, name: str) -> tuple:
     """The shape of member ``name`` of an open npz, from its header (the data is not read)."""
     with z.zip.open(name + ".npy") as f:
-        version = np.lib.format.read_magic(f)
-        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        return read(f)[0]
+        return npy_header_shape(f)
 
 
 def _read_npz(path: Path, fmt: str):

@@ -92,7 +92,19 @@ def _near_ground_surface(logdir: Path, city: np.ndarray, tol_m: float) -> np.nda
     if not heights or not sims:
         raise InputError("no ground-height surface (*ground_height_surface*.npy + *Sim2_city.json)",
                          file=logdir / "map")
-    gh = np.load(heights[0]).astype(float)
+    from ..lidar.io import npy_header_shape
+    from ..raster import check_raster_size
+
+    # its header's shape first: a corrupt header asking for GBs is refused before anything is read
+    try:
+        with open(heights[0], "rb") as f:
+            shape = npy_header_shape(f)
+    except ValueError as e:
+        raise InputError(f"not a NumPy .npy file ({e})", file=heights[0]) from None
+    if len(shape) != 2:
+        raise InputError(f"a ground-height surface is one 2-D array, got shape {shape}", file=heights[0])
+    check_raster_size(shape, 1, 8.0, what="ground-height surface", file=heights[0])
+    gh = np.load(heights[0], allow_pickle=False).astype(float)
     sim = json.loads(sims[0].read_text())
     R = np.asarray(sim["R"], float).reshape(2, 2)
     uv = float(sim["s"]) * (city[:, :2] @ R.T + np.asarray(sim["t"], float))
