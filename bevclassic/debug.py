@@ -181,8 +181,10 @@ def _places_picture(window, result: LocalizationResult, truth: Pose2D | None, ve
     if verdict is not None:
         def rank(key):
             return "none" if verdict[key] is None else f"#{verdict[key] + 1}"
-        lines += [f"truth's place: {rank('shortlist_rank')} of {n} by descriptor, {rank('order_rank')} in the "
-                  f"4 m order (the first {tr['places_sent']} offer their pairs)",
+        deeper = (f"; {rank('second_shortlist_rank')} of the second pass's {verdict['second_shortlisted']} deeper"
+                  if verdict["second_shortlisted"] else "")
+        lines += [f"truth's place: {rank('shortlist_rank')} of {n} by descriptor{deeper}, {rank('order_rank')} in "
+                  f"the 4 m order (the first {tr['places_sent']} offer their pairs)",
                   f"truth's pair: {rank('pair_rank')} of {pool} (the best {tr['max_pairs']} refined)",
                   "found" if verdict["stage"] == "found" else f"lost at: {verdict['stage']}"]
     band = np.zeros((16 * len(lines) + 8, img.shape[1], 3), np.uint8)

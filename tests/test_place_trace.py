@@ -115,3 +115,25 @@ def test_window_mode_has_no_place_trace():
     q = render_query(town, POSES[0], EgoFrame((200, 200), 0.5))
     res = r.retrieve(q, r.prepare(town, SearchGrid.of_cell_size(TOWN, 50.0)))
     assert "place_search" not in res.debug
+
+
+def test_a_second_pass_records_its_deeper_shortlist_and_the_verdict_reads_it():
+    pose = POSES[0]
+    r, res = _search(pose, place_candidates=3, place_second_candidates=50, place_second_margin=1.0)
+    tr = res.debug["place_search"]
+    assert "place_second_pass" in res.debug and "second_pairs" in tr
+    first, deep = np.asarray(tr["shortlist_xy"]), np.asarray(tr["second_shortlist_xy"])
+    assert 0 < len(deep) <= 50 - 3
+    # the deeper places lie in blocks the first shortlist does not hold
+    sep = r.config.place_separation_m
+    lo = r.prepare_map(toy_town(seed=3, size_m=400.0)).places.xy.min(0)  # the origin of PlaceIndex.blocks
+    fb = {tuple(b) for b in np.floor((first - lo) / sep).astype(int)}
+    assert not fb & {tuple(b) for b in np.floor((deep - lo) / sep).astype(int)}
+    # a truth only the deeper shortlist holds, whose pair did not compete: lost after the shortlist
+    far = Pose2D(pose.x + 150.0, pose.y, pose.yaw)
+    at = deep[5]
+    truth = Pose2D(float(at[0]) + 1.0, float(at[1]), 0.0)
+    v = place_search_verdict({**tr, "pairs": [], "second_pairs": []}, truth, far)
+    assert v["stage"] == "not sent" and v["shortlist_rank"] is None and v["second_shortlist_rank"] is not None
+    v = place_search_verdict({**tr, "pairs": [], "second_pairs": [], "second_shortlist_xy": deep[:0]}, truth, far)
+    assert v["stage"] == "shortlist" and v["second_shortlist_rank"] is None

@@ -655,7 +655,9 @@ class PyramidRetriever:
         ``place_rescore_pairs`` by 4 m score are rescored: a place near the cut may offer pairs that
         are not), ``pairs`` the pairs that compete for the refine's ``max_pairs`` as (score, x, y,
         yaw): 2 m scores with the rescore (``rescore`` True), 4 m ones without; a second pass adds
-        ``second_pairs`` (:meth:`retrieve`). None when the query has no descriptor."""
+        ``second_pairs`` (:meth:`retrieve`) and, when it reaches a deeper shortlist,
+        ``second_shortlist_xy`` (its places in blocks the first lacks). None when the query has no
+        descriptor."""
         cfg = self.config
         # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
         # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
@@ -814,6 +816,7 @@ class PyramidRetriever:
                 blocks = index.places.blocks(cfg.place_separation_m)
                 new = ~np.isin(blocks[deep], blocks[shortlist])
                 deep, d2 = deep[new], np.maximum(d2[new], 0.0)
+                trace["second_shortlist_xy"] = index.places.xy[deep]  # descriptor order, the first's blocks out
                 if len(deep):
                     part = filtered(deep)
                     r2 = ranked(part[4], d2)
@@ -1211,9 +1214,10 @@ def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0,
       offered its pairs, but none reached the refine at the truth: the 2 m rescore moved it,
       its heading modes missed the truth's, or the rescore's budget cut it).
 
-    A second pass that reached places past the first's (``second_pairs``) finds the truth's pair
-    in those pairs; its deeper shortlist is not in the trace, so a truth it found keeps the first
-    pass's ranks."""
+    A second pass's pairs (``second_pairs``) compete with the first's. When only its deeper
+    shortlist (``second_shortlist_xy``) holds a place near the truth, ``second_shortlist_rank`` says
+    where, and a truth lost after it is "not sent" (the deeper places' 4 m scores are not in the
+    trace); "shortlist" means neither shortlist held it."""
     tx, ty, tyaw = float(truth.x), float(truth.y), float(truth.yaw)
 
     def first(mask) -> int | None:
@@ -1222,6 +1226,8 @@ def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0,
 
     sxy = np.asarray(trace["shortlist_xy"], float).reshape(-1, 2)
     shortlist = first(np.hypot(sxy[:, 0] - tx, sxy[:, 1] - ty) <= near_m)
+    dxy = np.asarray(trace.get("second_shortlist_xy", np.zeros((0, 2))), float).reshape(-1, 2)
+    deeper = first(np.hypot(dxy[:, 0] - tx, dxy[:, 1] - ty) <= near_m)
     order = np.argsort(-np.asarray(trace["rank_score"], float), kind="stable")
     bxy = np.asarray(trace["best_xy"], float).reshape(-1, 2)[order]
     by_order = first(np.hypot(bxy[:, 0] - tx, bxy[:, 1] - ty) <= pair_m)
@@ -1236,7 +1242,7 @@ def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0,
     elif pair is not None:
         stage = "pair rank" if pair >= trace["max_pairs"] else "refine/re-rank"
     elif shortlist is None:
-        stage = "shortlist"
+        stage = "shortlist" if deeper is None else "not sent"
     elif by_order is None:
         stage = "4 m offset"
     elif by_order >= trace["places_sent"]:
@@ -1244,6 +1250,7 @@ def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0,
     else:
         stage = "pair"
     return {"stage": stage, "error_m": error, "shortlist_rank": shortlist, "shortlisted": len(sxy),
+            "second_shortlist_rank": deeper, "second_shortlisted": len(dxy),
             "order_rank": by_order, "places_sent": int(trace["places_sent"]), "pair_rank": pair,
             "pairs": len(pool), "rescore": bool(trace["rescore"]), "second_pass": second is not None,
             "max_pairs": int(trace["max_pairs"])}
