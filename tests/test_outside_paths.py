@@ -7,27 +7,19 @@ import os
 import pytest
 
 from bevclassic.cli import build_parser, main
-from bevclassic.dataset import DatasetWriter, Sample
-from bevclassic.geometry import EgoFrame, Pose2D
-from bevclassic.raster import render_query
 
-from test_retrieval import toy_town
+from test_probe15 import _tiny_dataset
 
 
 def _linked_dataset(tmp_path):
-    """A dataset whose map is a symlink to a file outside its folder."""
-    town = toy_town(seed=5, size_m=200.0)
-    with DatasetWriter(tmp_path / "src", classes=town.classes, grid_cells=4) as w:
-        rel = w.add_map("town", town)
-        pose = Pose2D(101.0, 98.0, 0.7)
-        q, _ = w.write_query("q0", render_query(town, pose, EgoFrame((120, 120), 0.5)))
-        w.add_sample(Sample(id="q0", map=rel, window=(40.0, 40.0, 160.0, 160.0), pose=pose, query=q))
+    """A dataset whose maps and queries are symlinks to folders outside it."""
+    src = _tiny_dataset(tmp_path)
     ds = tmp_path / "linked"
     ds.mkdir()
     for name in ("dataset.json", "samples.jsonl"):
-        (ds / name).write_bytes((tmp_path / "src" / name).read_bytes())
-    os.symlink(tmp_path / "src" / "maps", ds / "maps")
-    os.symlink(tmp_path / "src" / "queries", ds / "queries")
+        (ds / name).write_bytes((src / name).read_bytes())
+    os.symlink(src / "maps", ds / "maps")
+    os.symlink(src / "queries", ds / "queries")
     return ds
 
 
