@@ -38,7 +38,7 @@ import numpy as np
 from ._io import check_own_folder, listed_files, remove_stale
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
-from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, heat,
+from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, fit, heat,
                   label, save_rgb, tile)
 
 __all__ = ["write_bundle", "jsonable"]
@@ -81,29 +81,26 @@ def _shown_pose(result: LocalizationResult) -> Pose2D | None:
 def _map_base(window, size: int = 800) -> tuple[np.ndarray, float]:
     """The map, darkened so the annotations read, ``size`` px on its long side, and its scale
     (picture px per raster px). A city's raster is strided before it is coloured: its full
-    resolution would be an RGB copy of GBs for an 800 px picture."""
-    import cv2
-
+    resolution would be an RGB copy of GBs for an 800 px picture. Drawn on, so each picture
+    takes a copy."""
     h, w = window.layers.shape[1:]
     step = max(1, max(h, w) // (2 * size))
-    base = colorize(window.layers[:, ::step, ::step], window.classes)
-    scale = size / max(h, w)
-    img = cv2.resize(base, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
-    return (0.6 * img).astype(np.uint8), scale
+    img = fit(colorize(window.layers[:, ::step, ::step], window.classes), size, interpolation="area")
+    return (0.6 * img).astype(np.uint8), size / max(h, w)
 
 
-def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | None, size: int = 800) -> np.ndarray:
+def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | None,
+                    base: tuple[np.ndarray, float]) -> np.ndarray:
     import cv2
 
     frame = window.frame
-    img, scale = _map_base(window, size)
+    img, scale = base[0].copy(), base[1]
     scores = np.asarray(result.retrieval.cell_scores, float)
     fin = np.isfinite(scores)
     lo, hi = (float(scores[fin].min()), float(scores[fin].max())) if fin.any() else (0.0, 1.0)
     # a whole city's grid (100 x 100 cells of 50 m) at 800 px: cells of 8 px, too small for a
     # score and, below 12 px, for their lines
-    x0, y0, x1, y1 = grid.window
-    cell_px = min((x1 - x0) / grid.cols, (y1 - y0) / grid.rows) / frame.resolution * scale
+    cell_px = min(grid.cell_size) / frame.resolution * scale
     for r in range(grid.rows if cell_px >= 12 else 0):
         for c in range(grid.cols):
             x0, y0, x1, y1 = grid.cell_bounds(r, c)
@@ -143,13 +140,13 @@ def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | No
 
 
 def _places_picture(window, result: LocalizationResult, truth: Pose2D | None, verdict: dict | None,
-                    size: int = 800) -> np.ndarray:
+                    base: tuple[np.ndarray, float]) -> np.ndarray:
     """The first pass of a whole-map place search on the map (``debug["place_search"]``)."""
     import cv2
 
     tr = result.retrieval.debug["place_search"]
     frame = window.frame
-    img, scale = _map_base(window, size)
+    img, scale = base[0].copy(), base[1]
 
     def px(xy) -> np.ndarray:
         xy = np.asarray(xy, float).reshape(-1, 2)
@@ -294,7 +291,8 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
         q = cv2.resize(q, (q.shape[1] * 2, q.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
         files["query"] = save_rgb(out / "query.png", q).name
         panels.append(label(q, f"query ({result.frames_used} frame(s)), forward up"))
-    wimg = _window_picture(window, grid, result, truth)
+    base = _map_base(window)  # coloured once for the window and the place-search pictures
+    wimg = _window_picture(window, grid, result, truth, base)
     files["window"] = save_rgb(out / "window.png", wimg).name
     panels.append(label(wimg, "window: cell scores, #1 red, hypotheses orange, truth green"))
     place_verdict = None
@@ -303,7 +301,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
 
         if truth is not None:  # the pose written (None when declined), not a declined alignment's
             place_verdict = place_search_verdict(result.retrieval.debug["place_search"], truth, result.pose)
-        pimg = _places_picture(window, result, truth, place_verdict)
+        pimg = _places_picture(window, result, truth, place_verdict, base)
         files["places"] = save_rgb(out / "places.png", pimg).name
         panels.append(label(pimg, "place search: shortlist, rescored, truth green, answer red"))
     ov = _overlay(window, result, truth)

@@ -35,14 +35,14 @@ def _town(seed: int = 3, size: float = 300.0) -> MapRaster:
 def test_debug_window_picture_draws_every_cell_of_a_6x10_grid():
     from types import SimpleNamespace
 
-    from bevclassic.debug import _window_picture
+    from bevclassic.debug import _map_base, _window_picture
 
     # an empty map: only the picture's own annotations are not background
     window = MapRaster(np.zeros((len(CLASSES), 60, 100), bool), CLASSES, MapFrame(GRID.window, 1.0))
     scores = np.arange(60, dtype=float).reshape(6, 10)
     result = SimpleNamespace(retrieval=SimpleNamespace(cell_scores=scores, candidates=()), query=None,
                              hypotheses=(), pose=None, alignment=None, p_2m=0.0)
-    img = _window_picture(window, GRID, result, None, size=800)
+    img = _window_picture(window, GRID, result, None, _map_base(window, 800))
     assert img.shape[:2] == (480, 800)                    # 100 x 60 m at 8 px per metre
     grey = np.all(img == 90, axis=-1)
     # every cell's outline: grey lines on the column and row boundaries (the far edges fall
