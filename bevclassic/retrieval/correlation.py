@@ -106,8 +106,9 @@ def build_candidates(entries, cell_scores: np.ndarray, *, max_candidates: int, d
     return Retrieval(cands, cell_scores, C.margin_of(cell_scores, cands[0].cell), True, "", debug)
 
 
-#: most headings of the exhaustive search: it keeps a window-sized surface per heading (~0.47 MB
-#: each on a 500 m window: 2880 took 1.5 GB); 720 is 0.5 deg, as the pyramid's coarse_rotations
+#: most headings of an exhaustive search (this retriever's ``rotations``, the pyramid's
+#: ``coarse_rotations``): it keeps a window-sized surface per heading (~0.47 MB each on a 500 m
+#: window: 2880 took 1.5 GB); 720 is 0.5 deg
 MAX_ROTATIONS = 720
 
 

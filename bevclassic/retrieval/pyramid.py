@@ -71,7 +71,7 @@ from . import _features as F
 from . import places as P
 from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rspectrum
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
-from .correlation import build_candidates, default_channels
+from .correlation import MAX_ROTATIONS, build_candidates, default_channels
 
 __all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex", "place_search_verdict", "PLACE_STAGES"]
 
@@ -246,8 +246,6 @@ def _half_sweep(span_deg: float, step_deg: float) -> float:
     return float(round(half)) if half < 1e15 else math.inf
 
 
-#: most coarse headings (memory grows with each; see PyramidRetriever.Config.__post_init__)
-MAX_COARSE_ROTATIONS = 720
 #: most headings one local search sweeps per pair (``2 span / step + 1``; the presets sweep 5): each
 #: heading is a rendered template and a slice of every pair's scores, so a tiny step asks for
 #: gigabytes (``fine_step_deg`` 0.01: 3 GB on one sample)
@@ -261,10 +259,10 @@ class PyramidRetriever:
     @dataclass
     class Config:
         coarse_resolution: float = 4.0
-        #: coarse headings over 360 deg; at most MAX_COARSE_ROTATIONS: the coarse volume holds a
+        #: coarse headings over 360 deg; at most correlation.MAX_ROTATIONS: the coarse volume holds a
         #: map-sized surface per heading (~0.34 MB each on a 500 m window, far more on a city), and 720
         #: (0.5 deg) is finer than a 4 m lattice can tell apart
-        coarse_rotations: int = option(36, ge=4, le=MAX_COARSE_ROTATIONS)
+        coarse_rotations: int = option(36, ge=4, le=MAX_ROTATIONS)
         fine_resolution: float = 2.0
         #: fine headings: +-fine_span_deg around each coarse heading in fine_step_deg steps
         fine_span_deg: float = 5.0
