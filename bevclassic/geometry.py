@@ -29,7 +29,7 @@ from .errors import InputError
 __all__ = [
     "Pose2D", "MapFrame", "EgoFrame", "wrap_angle", "angle_diff", "warp_layers",
     "pixel_transform", "CV_FROM_CONTINUOUS", "grid_steps", "SNAP_EPS", "rotated_stack",
-    "rigid_transform_problem", "intrinsics_problem",
+    "rigid_transform_problem", "intrinsics_problem", "QUERY_M",
 ]
 
 # continuous (corner) pixel coordinates -> OpenCV (centre) pixel coordinates
@@ -311,6 +311,11 @@ class MapFrame:
         frame = MapFrame((self.bounds[0] + c0 * r, self.bounds[3] - r1 * r,
                           self.bounds[0] + c1 * r, self.bounds[3] - r0 * r), r)
         return slice(r0, r1), slice(c0, c1), frame
+
+
+#: the edge of the paper's BEV query, metres (100 m x 100 m around the vehicle): the builders' and
+#: renderers' default canvas
+QUERY_M = 100.0
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InputError
-from .geometry import EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
+from .geometry import QUERY_M, EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
 from .limits import Limit
 
 __all__ = [
@@ -323,7 +323,7 @@ def render_query(map_raster: MapRaster, pose: Pose2D, frame: EgoFrame | None = N
 
     Pixels that fall outside the map are marked invalid.
     """
-    frame = frame or EgoFrame.square(100.0, map_raster.resolution)
+    frame = frame or EgoFrame.square(QUERY_M, map_raster.resolution)
     # float32 layers, their warp and the validity mask
     check_raster_size(frame.shape, len(map_raster.classes) + 1, 8.0, what="BEV query")
     # query pixel -> map pixel

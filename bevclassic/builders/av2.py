@@ -28,7 +28,7 @@ import numpy as np
 
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
-from ..geometry import EgoFrame, Pose2D
+from ..geometry import QUERY_M, EgoFrame, Pose2D
 from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.av2 import read_av2_map
@@ -99,7 +99,7 @@ def _pose_at(poses: dict[int, np.ndarray], stamps: np.ndarray, ts: int, max_gap:
 
 
 def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: float = 500.0,
-              max_offset_m: float = 200.0, query_m: float = 100.0, history: int = 1, lidar: str = "feather",
+              max_offset_m: float = 200.0, query_m: float = QUERY_M, history: int = 1, lidar: str = "feather",
               copy_sensors: bool = False, max_pose_gap_ns: int = 50_000_000, overwrite: bool = False,
               progress: Callable[[int], None] | None = None) -> BuildSummary:
     """Write every lidar sweep of an Argoverse 2 log as a format-v1 sample.

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..dataset import DatasetWriter, HistoryFrame, Sample
-from ..geometry import EgoFrame
+from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, check_raster_size, positive_finite
 from ..synth.search_window import perturbed_window, sample_rng
 from ..vector.model import VectorMap
@@ -34,7 +34,7 @@ _POSE, _CORRUPT, _HISTORY = 0, 1, 2
 
 def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", seed: int = 0,
                    resolution: float = 0.5, window_m: float = 500.0, max_offset_m: float = 200.0,
-                   query_m: float = 100.0, frames: int = 1, step_m: float = 5.0, map_mode: str = "auto",
+                   query_m: float = QUERY_M, frames: int = 1, step_m: float = 5.0, map_mode: str = "auto",
                    name: str | None = None, overwrite: bool = False,
                    progress: Callable[[int], None] | None = None) -> BuildSummary:
     """Write a format-v1 dataset of ground-truth queries on a real vector map.

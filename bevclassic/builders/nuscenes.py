@@ -32,7 +32,7 @@ import numpy as np
 from .._io import load_json
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
-from ..geometry import EgoFrame, Pose2D
+from ..geometry import QUERY_M, EgoFrame, Pose2D
 from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.nuscenes import read_nuscenes_map
@@ -126,7 +126,7 @@ def _link(src: Path, dst: Path, copy: bool) -> None:
 
 def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str = "val", seed: int = 0,
                    resolution: float = 0.5, window_m: float = 500.0, max_offset_m: float = 200.0,
-                   query_m: float = 100.0, history: int = 2, gt_query: bool = True, cameras: bool = True,
+                   query_m: float = QUERY_M, history: int = 2, gt_query: bool = True, cameras: bool = True,
                    copy_sensors: bool = False, map_mode: str = "per-sample", scenes: list[str] | None = None,
                    max_samples: int | None = None, overwrite: bool = False,
                    progress: Callable[[int], None] | None = None) -> BuildSummary:

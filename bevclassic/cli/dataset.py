@@ -68,13 +68,13 @@ def run(args) -> int:
 
     set_max_raster_mb(args.max_raster_mb)
     check_resolution(args.res)
-    from ..geometry import EgoFrame
+    from ..geometry import QUERY_M, EgoFrame
 
-    try:  # every builder writes 100 m queries: before reading the map, not a traceback after it
-        EgoFrame.square(100.0, args.res)
+    try:  # the builders' queries (QUERY_M): checked before reading the map, not a traceback after it
+        EgoFrame.square(QUERY_M, args.res)
     except ValueError:
-        print(f"bevclassic dataset {args.dataset_command}: error: --res {args.res:g}: the 100 m BEV query is not a "
-              f"whole number of {args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", file=sys.stderr)
+        print(f"bevclassic dataset {args.dataset_command}: error: --res {args.res:g}: the {QUERY_M:g} m BEV query is "
+              f"not a whole number of {args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", file=sys.stderr)
         return 2
     from ..dataset import DatasetWriter
 

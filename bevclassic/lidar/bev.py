@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import EgoFrame
+from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, BEVRaster
 from ._cells import at_points, cell_index
 from .curbs import CurbConfig, curb_cells, link_curbs, ring_curb_points
@@ -190,7 +190,7 @@ def lidar_bev(cloud: PointCloud, *, frame: EgoFrame | None = None, config: Lidar
     LidarBEV
     """
     cfg = config or LidarBEVConfig()
-    frame = frame or EgoFrame.square(100.0, 0.5)
+    frame = frame or EgoFrame.square(QUERY_M, 0.5)
     if cfg.fusion not in ("mean", "nearest"):
         raise ValueError(f"fusion must be 'mean' or 'nearest', got {cfg.fusion!r}")
     if cfg.accumulation not in ("per_sweep", "merged"):

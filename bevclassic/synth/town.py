@@ -180,10 +180,10 @@ class Town:
         -------
         BEVRaster on ``frame`` (default 100 m x 100 m at the map resolution).
         """
-        from ..geometry import EgoFrame
+        from ..geometry import QUERY_M, EgoFrame
         from ..raster import render_query
 
-        frame = frame or EgoFrame.square(100.0, self.frame.resolution)
+        frame = frame or EgoFrame.square(QUERY_M, self.frame.resolution)
         reach = 0.5 * math.hypot(*frame.extent_m) + 2 * self.frame.resolution
         x0, y0, x1, y1 = self.frame.bounds
         b = (max(x0, pose.x - reach), max(y0, pose.y - reach), min(x1, pose.x + reach), min(y1, pose.y + reach))
