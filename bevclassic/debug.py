@@ -14,7 +14,7 @@ Writes into a folder::
                          scored for the refine (rings), the best of those pairs (numbered), the
                          answer and the truth, and where the search lost the truth
                          (``bundle.json`` "place_search",
-                         :func:`~bevclassic.retrieval.pyramid.place_search_verdict`)
+                         :func:`~bevclassic.retrieval.place_search.place_search_verdict`)
     overlay.png          the query projected onto the map at the final pose, around it
     debug_<stage>_<key>.png   every 2D array the retriever / aligner put in its
                          ``debug`` (score or correlation surfaces), as heat maps;
@@ -297,7 +297,7 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     panels.append(label(wimg, "window: cell scores, #1 red, hypotheses orange, truth green"))
     place_verdict = None
     if result.retrieval is not None and "place_search" in result.retrieval.debug:
-        from .retrieval.pyramid import place_search_verdict
+        from .retrieval.place_search import place_search_verdict
 
         if truth is not None:  # the pose written (None when declined), not a declined alignment's
             place_verdict = place_search_verdict(result.retrieval.debug["place_search"], truth, result.pose)

@@ -15,7 +15,7 @@ of ``fast``) with the place search's steps recorded, and prints per query:
 - the final error and, from ``--ref`` (a ``city_variants.py --json`` file), the window's.
 
 and a table of where the queries the window finds and the place search misses were lost (the
-stage of :func:`bevclassic.retrieval.pyramid.place_search_verdict`, as ``bevclassic localize`` names
+stage of :func:`bevclassic.retrieval.place_search.place_search_verdict`, as ``bevclassic localize`` names
 it, from the retrieval's own trace; found: within 1 m; it orders the places with the prior, as the
 search does, where the ``coarse`` column uses the 4 m score alone). Every
 step is the first pass's: an unsure query's second pass (``place_second_pairs``) filters and
@@ -58,7 +58,7 @@ def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pa
     from bevclassic.presets import preset
     from bevclassic.retrieval import places as P
     from bevclassic.retrieval import pyramid as PY
-    from bevclassic.retrieval.pyramid import place_search_verdict
+    from bevclassic.retrieval.place_search import place_search_verdict
 
     ds = Dataset(path)
     samples = list(ds)[:n]

@@ -8,7 +8,8 @@ import numpy as np
 from bevclassic.geometry import EgoFrame, Pose2D
 from bevclassic.grid import SearchGrid
 from bevclassic.raster import render_query
-from bevclassic.retrieval.pyramid import PLACE_STAGES, PyramidRetriever, place_search_verdict
+from bevclassic.retrieval.place_search import PLACE_STAGES, place_search_verdict
+from bevclassic.retrieval.pyramid import PyramidRetriever
 
 from test_retrieval import toy_town
 

@@ -22,9 +22,9 @@ each block of the map, so the candidates are distinct spots rather than the neig
 one street. The phases also give each place's heading (:meth:`PlaceIndex.heading_profiles`):
 the coarse matched filter then scores a few metres around each place at only its best
 headings (:func:`heading_indices`, :func:`local_matched_filter`) instead of all of them.
-The retriever then scores its best pairs again at the fine level
-(:meth:`~bevclassic.retrieval.pyramid.PyramidRetriever._rescore_pairs`): the 4 m filter ranks
-a city's look-alikes above the truth, the 2 m masked NCC much less often.
+How the retriever uses them, one query at a time, is :mod:`~bevclassic.retrieval.place_search`:
+it scores the best pairs again at the fine level, because the 4 m filter ranks a city's
+look-alikes above the truth and the 2 m masked NCC much less often.
 """
 from __future__ import annotations
 

@@ -69,11 +69,12 @@ from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
 from . import places as P
+from .place_search import PlaceSearch, world_pairs
 from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rspectrum
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
 from .correlation import MAX_ROTATIONS, build_candidates, default_channels
 
-__all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex", "place_search_verdict", "PLACE_STAGES"]
+__all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -572,11 +573,9 @@ class PyramidRetriever:
         # 1. coarse exhaustive matched filter (or around the best places of a city)
         pc = index.positions("coarse")
         sep = math.radians(cfg.heading_separation_deg)
-        reach, rescored, deeper = cfg.fine_search_m, False, None
-        trace = None
+        reach, rescored, search = cfg.fine_search_m, False, None
         if index.places is not None:
-            pairs, surface, coarse_cells, deeper, trace = self._place_pairs(qc, qf, index, pc, weights, active,
-                                                                            support)
+            pairs, surface, coarse_cells, search = self._place_pairs(qc, qf, index, pc, weights, active, support)
             if cfg.place_rescore_pairs > 0:
                 reach, rescored = cfg.place_refine_search_m, True
         else:
@@ -584,28 +583,27 @@ class PyramidRetriever:
         pairs.sort(key=lambda p: -p[0])
         first = pairs[:cfg.max_pairs]
         qz0 = qz[0] if qz else None
+        second_pass = search is not None and search.rescored and cfg.place_second_pairs > 0
         # the refine's searches, kept for a second pass's refine of mostly the same pairs
-        memo = {} if deeper is not None and cfg.place_second_pairs > 0 else None
+        memo = {} if second_pass else None
         out = self._refine(query, qf, qz0, index, pc, first, surface, coarse_cells, weights, active, support, sep,
                            search_m=reach, rescored=rescored, memo=memo)
-        if trace is not None:
-            out.debug["place_search"] = trace
-        if deeper is None or cfg.place_second_pairs == 0 or not out.margin < cfg.place_second_margin:
+        if search is not None:
+            out.debug["place_search"] = search.trace
+        if not second_pass or not out.margin < cfg.place_second_margin:
             return out
         # 5. an unsure place search reaches deeper into the places' order: the extra rescored pairs
         # compete with the first pass's for the refine; when none enters the best max_pairs, the
         # refine would see the same pairs again and give the same answer
-        extra = deeper(cfg.place_second_pairs)
+        extra = search.deeper(cfg.place_second_pairs)
         merged = sorted(pairs + extra, key=lambda p: -p[0])[:cfg.max_pairs]
         second = {"margin": out.margin, "extra_pairs": len(extra), "refined": merged != first}
         if merged != first:
             out = self._refine(query, qf, qz0, index, pc, merged, surface, coarse_cells, weights, active, support,
                                sep, search_m=reach, rescored=rescored, memo=memo)
         out.debug["place_second_pass"] = second
-        if trace is not None:
-            # the extra pairs competed with the first pass's for the refine's max_pairs
-            trace = dict(trace, second_pairs=_world_pairs(pc, extra))
-            out.debug["place_search"] = trace
+        # the extra pairs competed with the first pass's for the refine's max_pairs
+        out.debug["place_search"] = dict(search.trace, second_pairs=world_pairs(pc, extra))
         return out
 
     def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
@@ -639,190 +637,34 @@ class PyramidRetriever:
         return pairs, surface, coarse_cells
 
     def _place_pairs(self, qc, qf, index: PyramidIndex, pc, weights, active, support):
-        """Coarse matched filter around the places whose ring descriptors are nearest the query's
-        (:meth:`~bevclassic.retrieval.places.PlaceIndex.best`); ``place_rescore_pairs`` pairs of
-        the best places are then scored again by the fine level's masked NCC (:meth:`_rescore_pairs`).
+        """The place search's first pass (:class:`~.place_search.PlaceSearch`): the coarse matched
+        filter around the places whose ring descriptors are nearest the query's, its best pairs
+        scored again by the fine level's masked NCC (:meth:`_rescore_pairs`).
 
-        Returns (pairs, surface, cell scores, deeper, trace): ``deeper(n)`` gives the second pass's
-        ``n`` next pairs, rescored (None without the rescore or without places); ``trace`` is what
-        the first pass saw, for :func:`place_search_verdict` (``debug["place_search"]``):
-        ``shortlist_xy`` / ``distance`` the shortlisted places' world xy and descriptor distances
-        (descriptor order), ``coarse_score`` / ``best_xy`` each place's best 4 m score and the world xy
-        of that offset, ``rank_score`` the score less the prior that orders them, ``places_sent`` how
-        many places of that order offered their heading-mode pairs (with the rescore, its best
-        ``place_rescore_pairs`` by 4 m score are rescored: a place near the cut may offer pairs that
-        are not), ``pairs`` the pairs that compete for the refine's ``max_pairs`` as (score, x, y,
-        yaw): 2 m scores with the rescore (``rescore`` True), 4 m ones without; a second pass adds
-        ``second_pairs`` (:meth:`retrieve`) and, when it reaches a deeper shortlist,
-        ``second_shortlist_xy`` (its places in blocks the first lacks). None when the query has no
-        descriptor."""
+        Returns (pairs, surface, cell scores, search): ``search`` holds the query's trace and gives
+        the second pass its deeper pairs; None when the query has no descriptor."""
         cfg = self.config
         # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
         # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
-        # debug["coarse_surface"] is then None, the cell scores are pooled from the places below)
+        # debug["coarse_surface"] is then None, the cell scores are pooled from the places)
         surface = np.full(pc.shape, -np.inf, np.float32) if cfg.place_rescore_pairs == 0 else None
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
-            return [], surface, np.full(pc.grid.shape, -np.inf), None, None
-        shortlist, dist = index.places.best(qd, cfg.place_candidates, cfg.place_separation_m,
-                                            phase_weight=cfg.place_phase_weight, pool=cfg.place_phase_pool,
-                                            with_distances=True)
-        yaws = C.yaw_grid(cfg.coarse_rotations)
+            return [], surface, np.full(pc.grid.shape, -np.inf), None
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
         radii, groups = support
-        vals, wts = self._turned_templates(qc, yaws, resolution=cfg.coarse_resolution, size=sc)
+        vals, wts = self._turned_templates(qc, C.yaw_grid(cfg.coarse_rotations), resolution=cfg.coarse_resolution,
+                                           size=sc)
         vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.coarse_resolution)
         q = _matched_templates(vals, wts, weights, active, groups)
-        t = min(int(math.ceil(cfg.place_search_m / cfg.coarse_resolution)), (min(pc.shape) - 1) // 2)
-        span = 2 * t + 1
 
-        def filtered(places):
-            """The 4 m matched filter around ``places`` (place indices) at their headings ->
-            (headings or None, rows, columns, (P, headings, span, span) scores, (P, span^2) best)."""
-            hd = None
-            if cfg.place_headings > 0:
-                hd = P.heading_indices(index.places.heading_profiles(qd, places, yaws), cfg.place_headings,
-                                       cfg.place_heading_spread)
-            ci, cj = np.array(pc.indices_of(index.places.xy[places]), int).reshape(-1, 2).T
-            ci, cj = np.clip(ci, t, pc.shape[0] - 1 - t), np.clip(cj, t, pc.shape[1] - 1 - t)
-            # the template centred on position (i, j) has its top-left corner on canvas pixel (i, j)
-            vol = P.local_matched_filter(q, index.coarse, list(zip(ci - t, cj - t)), span, hd,
-                                         run=1 if hd is None else 2 * cfg.place_heading_spread + 1)
-            return hd, ci, cj, vol, vol.max(1).reshape(len(ci), -1)
+        def rescore(pairs, limit=None):
+            return self._rescore_pairs(qf, index, pc, pairs, weights, active, support, limit=limit)
 
-        first = filtered(shortlist)
-        _, ci, cj, vol, best = first
-        off = np.arange(span) - t
-        rows = (ci[:, None, None] + off[None, :, None]).repeat(span, 2).reshape(len(ci), -1)
-        cols = (cj[:, None, None] + off[None, None, :]).repeat(span, 1).reshape(len(ci), -1)
-        if surface is not None:
-            np.maximum.at(surface, (rows, cols), best)
-        # the surface is -inf away from the places: each cell's maximum is that of the place scores
-        # inside it, without pooling the whole map's surface; a place whose offsets all lie in one
-        # cell (nearly all: cells are far larger than +-place_search_m) gives it its best score
-        coarse_cells = np.full(pc.grid.shape, -np.inf)
-        cr, cc = pc.cell_rows[rows], pc.cell_cols[cols]
-        one = (cr == cr[:, :1]).all(1) & (cc == cc[:, :1]).all(1)
-        np.maximum.at(coarse_cells, (cr[one, 0], cc[one, 0]), best[one].max(1))
-        np.maximum.at(coarse_cells, (cr[~one], cc[~one]), best[~one])
-        sep = math.radians(cfg.heading_separation_deg)
-        # only the best max_pairs (or place_rescore_pairs) pairs are kept: they come from at most
-        # as many places that rank best (coarse score and, with place_prior_weight, descriptor distance)
-        wanted = cfg.place_rescore_pairs or cfg.max_pairs
-        # (squared distances a hair below 0 are float32 cancellation; a median of 0, half the
-        # shortlist matching the query exactly, e.g. an empty query on an empty map, ranks nothing)
-        dist = np.maximum(dist, 0.0) if len(dist) else dist
-        med = float(np.median(dist)) if len(dist) else 0.0
-
-        def ranked(best, d):
-            """Each place's best 4 m score less the prior: ``place_prior_weight`` x its descriptor
-            distance ``d`` over the first shortlist's median (the deeper shortlist's places on that
-            same scale)."""
-            r = best.max(1)
-            if cfg.place_prior_weight > 0 and med > 0:
-                # the distance over the query's own median: its scale varies by query (observed rings,
-                # channels) while the coarse scores' spread does not
-                r = r - cfg.place_prior_weight * d / med
-            return r
-
-        rank = ranked(best, dist)
-        order = np.argsort(-rank, kind="stable")
-
-        def mode_rows(part, top):
-            """Each place of ``top`` (indices into :func:`filtered`'s ``part``), in order, with its
-            heading-mode pairs, lazily: the modes are found for a block of places at a time, and only
-            for the blocks a caller reaches (the first pass stops at its rescore budget, the second
-            pass's merge after the pairs it takes; each place's modes are its own row's) -> (place,
-            pairs)."""
-            hd, ci, cj, vol, best = part
-            for lo in range(0, len(top), 32):
-                block = top[lo:lo + 32]
-                a_b = np.divmod(best[block].argmax(1), span)
-                profiles = vol[block, :, a_b[0], a_b[1]]
-                if hd is not None:  # headings not tested cannot be modes
-                    full = np.full((len(block), len(yaws)), -np.inf, np.float32)
-                    full[np.arange(len(block))[:, None], hd[block]] = profiles
-                    profiles = full
-                modes = C.heading_modes_rows(profiles, yaws, cfg.headings_per_peak, min_separation=sep)
-                for p, a, b, found in zip(block.tolist(), a_b[0].tolist(), a_b[1].tolist(), modes):
-                    yield p, [(s, int(ci[p]) - t + a, int(cj[p]) - t + b, yaw) for yaw, s in found
-                              if np.isfinite(s)]
-
-        def mode_pairs(part, top, wanted):
-            """The heading-mode pairs of the places ``top`` of ``part`` in their order, until
-            ``wanted`` -> (pairs, places used)."""
-            out, used = [], len(top)
-            for n, (_, got) in enumerate(mode_rows(part, top)):
-                out += got
-                if len(out) >= wanted:
-                    used = n + 1
-                    break
-            return out, used
-
-        def merged_pairs(parts, need):
-            """The first ``need`` pairs of the places of ``parts`` ((part, places, their keys), each
-            in order of non-increasing key) taken by their place's key, highest first, an earlier
-            part's place first on ties: a stable sort of all their pairs by key, without the modes
-            of the places past the ``need``-th pair."""
-            rows = [mode_rows(part, top) for part, top, _ in parts]
-            keys = [np.asarray(k, float)[top] for _, top, k in parts]
-            at = [0] * len(parts)
-            heads = [next(r, None) for r in rows]
-            out = []
-            while len(out) < need:
-                live = [i for i, h in enumerate(heads) if h is not None]
-                if not live:
-                    break
-                # the highest key; on ties the earliest part (max returns the first of equal keys)
-                i = max(live, key=lambda i: keys[i][at[i]])
-                out += heads[i][1]
-                at[i] += 1
-                heads[i] = next(rows[i], None)
-            return out[:need]
-
-        pairs, used = mode_pairs(first, order[:wanted], wanted if cfg.place_rescore_pairs else math.inf)
-        at = best.argmax(1)
-        trace = {"shortlist_xy": index.places.xy[shortlist], "distance": dist, "coarse_score": best.max(1),
-                 "best_xy": pc.world(ci - t + at // span, cj - t + at % span).astype(np.float32),
-                 "rank_score": rank, "places_sent": int(min(used, len(order))),
-                 "rescore": cfg.place_rescore_pairs > 0, "max_pairs": cfg.max_pairs}
-        if cfg.place_rescore_pairs == 0:
-            trace["pairs"] = _world_pairs(pc, pairs)
-            return pairs, surface, coarse_cells, None, trace
-        by_coarse = sorted(pairs, key=lambda p: -p[0])
-        pairs = self._rescore_pairs(qf, index, pc, by_coarse, weights, active, support)
-        trace["pairs"] = _world_pairs(pc, pairs)
-
-        def deeper(n: int) -> list:
-            """The next ``n`` pairs of the places' order (the first pass's pairs past its rescore
-            budget first; with ``place_second_candidates`` the places of the deeper shortlist
-            ranked among the rest of the first), rescored; [] when off or none are left."""
-            if n <= 0:
-                return []
-            more = by_coarse[cfg.place_rescore_pairs:]
-            need = n - len(more)
-            if need <= 0:
-                return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
-            parts = [(first, order[used:used + need], rank)]
-            if cfg.place_second_candidates > cfg.place_candidates:
-                pool = int(math.ceil(cfg.place_phase_pool * cfg.place_second_candidates / cfg.place_candidates))
-                deep, d2 = index.places.best(qd, cfg.place_second_candidates, cfg.place_separation_m,
-                                             phase_weight=cfg.place_phase_weight, pool=pool, with_distances=True)
-                # one place per block: a block the first shortlist holds is not searched again (with
-                # its larger phase pool the deeper shortlist may name another place of it)
-                blocks = index.places.blocks(cfg.place_separation_m)
-                new = ~np.isin(blocks[deep], blocks[shortlist])
-                deep, d2 = deep[new], np.maximum(d2[new], 0.0)
-                trace["second_shortlist_xy"] = index.places.xy[deep]  # descriptor order, the first's blocks out
-                if len(deep):
-                    part = filtered(deep)
-                    r2 = ranked(part[4], d2)
-                    parts.append((part, np.argsort(-r2, kind="stable")[:need], r2))
-            more += merged_pairs(parts, need)
-            return self._rescore_pairs(qf, index, pc, more, weights, active, support, limit=n)
-
-        return pairs, surface, coarse_cells, deeper, trace
+        search = PlaceSearch(cfg, index, pc, qd, q, rescore if cfg.place_rescore_pairs > 0 else None)
+        pairs, coarse_cells = search.first_pass(surface)
+        return pairs, surface, coarse_cells, search
 
     def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support, *,
                        limit: int | None = None):
@@ -1181,77 +1023,6 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
-
-
-#: where a whole-map place search can lose the truth, in the order the search meets them
-PLACE_STAGES = ("found", "shortlist", "4 m offset", "not sent", "pair", "pair rank", "refine/re-rank")
-
-
-def _world_pairs(pc, pairs) -> list[tuple[float, float, float, float]]:
-    """Pairs (score, position row, column, yaw) as (score, world x, world y, yaw)."""
-    xy = pc.world([p[1] for p in pairs], [p[2] for p in pairs]).reshape(-1, 2)
-    return [(float(p[0]), float(x), float(y), float(p[3])) for p, (x, y) in zip(pairs, xy)]
-
-
-def place_search_verdict(trace: dict, truth, pose=None, *, near_m: float = 12.0, pair_m: float = 6.0,
-                         pair_deg: float = 15.0, found_m: float = 2.0) -> dict:
-    """Where a place search (its ``debug["place_search"]`` trace) met the true pose ``truth``,
-    and where it lost it when the answer ``pose`` (None: no answer) is more than ``found_m`` off.
-
-    ``shortlist_rank``: the descriptor rank of the first shortlisted place within ``near_m`` of
-    the truth; ``order_rank``: the rank, in the order the places offer their pairs (best 4 m score
-    less the prior), of the first place whose best 4 m offset is within ``pair_m`` of it
-    (``places_sent`` of them offered theirs); ``pair_rank``: the rank by score of the first pair
-    within ``pair_m`` and ``pair_deg`` of it among those that competed for the refine (the first
-    pass's and a second pass's; the best ``max_pairs`` are refined). None: no such place or pair.
-    ``stage`` is the first of :data:`PLACE_STAGES` that failed, or "found":
-
-    - a pair at the truth competed: "pair rank" (ranked past ``max_pairs``) or "refine/re-rank";
-    - else "shortlist" (no place near the truth), "4 m offset" (one is, but no place's best 4 m
-      offset is at the truth), "not sent" (that place ranked past ``places_sent``) or "pair" (it
-      offered its pairs, but none reached the refine at the truth: the 2 m rescore moved it,
-      its heading modes missed the truth's, or the rescore's budget cut it).
-
-    A second pass's pairs (``second_pairs``) compete with the first's. When only its deeper
-    shortlist (``second_shortlist_xy``) holds a place near the truth, ``second_shortlist_rank`` says
-    where, and a truth lost after it is "not sent" (the deeper places' 4 m scores are not in the
-    trace); "shortlist" means neither shortlist held it."""
-    tx, ty, tyaw = float(truth.x), float(truth.y), float(truth.yaw)
-
-    def first(mask) -> int | None:
-        hit = np.flatnonzero(np.asarray(mask, bool))
-        return int(hit[0]) if len(hit) else None
-
-    sxy = np.asarray(trace["shortlist_xy"], float).reshape(-1, 2)
-    shortlist = first(np.hypot(sxy[:, 0] - tx, sxy[:, 1] - ty) <= near_m)
-    dxy = np.asarray(trace.get("second_shortlist_xy", np.zeros((0, 2))), float).reshape(-1, 2)
-    deeper = first(np.hypot(dxy[:, 0] - tx, dxy[:, 1] - ty) <= near_m)
-    order = np.argsort(-np.asarray(trace["rank_score"], float), kind="stable")
-    bxy = np.asarray(trace["best_xy"], float).reshape(-1, 2)[order]
-    by_order = first(np.hypot(bxy[:, 0] - tx, bxy[:, 1] - ty) <= pair_m)
-    second = trace.get("second_pairs")
-    pool = sorted(list(trace["pairs"]) + list(second or []), key=lambda p: -p[0])
-    pair = first([math.hypot(x - tx, y - ty) <= pair_m
-                  and abs(math.degrees(math.remainder(yaw - tyaw, 2 * math.pi))) <= pair_deg
-                  for _, x, y, yaw in pool])
-    error = None if pose is None else math.hypot(pose.x - tx, pose.y - ty)
-    if error is not None and error <= found_m:
-        stage = "found"
-    elif pair is not None:
-        stage = "pair rank" if pair >= trace["max_pairs"] else "refine/re-rank"
-    elif shortlist is None:
-        stage = "shortlist" if deeper is None else "not sent"
-    elif by_order is None:
-        stage = "4 m offset"
-    elif by_order >= trace["places_sent"]:
-        stage = "not sent"
-    else:
-        stage = "pair"
-    return {"stage": stage, "error_m": error, "shortlist_rank": shortlist, "shortlisted": len(sxy),
-            "second_shortlist_rank": deeper, "second_shortlisted": len(dxy),
-            "order_rank": by_order, "places_sent": int(trace["places_sent"]), "pair_rank": pair,
-            "pairs": len(pool), "rescore": bool(trace["rescore"]), "second_pass": second is not None,
-            "max_pairs": int(trace["max_pairs"])}
 
 
 def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
