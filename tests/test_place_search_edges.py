@@ -1,6 +1,8 @@
 """The whole-map place search's options at their edges (the first three were bugs found in review)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -62,3 +64,22 @@ def test_place_search_options_off_or_at_zero_still_find_the_truth(options, town_
         best = r.retrieve(render_query(town, pose, EgoFrame((200, 200), 0.5)), index).best.pose
         assert np.hypot(best.x - pose.x, best.y - pose.y) < 0.5
         assert abs(np.remainder(best.yaw - pose.yaw + np.pi, 2 * np.pi) - np.pi) < np.radians(2.0)
+
+
+@pytest.mark.parametrize("rescore", [100, 0])
+def test_a_query_without_an_observed_inner_ring_fails_with_a_reason(rescore, town_index):
+    # the ring descriptor is the prefix of rings a query observed: with the inner 15 m unknown it
+    # has none, so no place can be ranked; the retrieval says so instead of searching blind
+    town, map_index = town_index
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0, place_rescore_pairs=rescore))
+    q = render_query(town, Pose2D(203.0, 196.0, 0.7), EgoFrame((200, 200), 0.5))
+    yy, xx = np.mgrid[:200, :200]
+    q = dataclasses.replace(q, valid=q.valid & (np.hypot(yy - 99.5, xx - 99.5) * 0.5 > 15.0))
+    res = r.retrieve(q, r.view(map_index, grid))
+    assert not res.ok and res.reason == "no candidate position scored" and not res.candidates
+    assert "place_search" not in res.debug and res.debug["pairs"] == 0
+    # the same query with its centre observed is found: the failure is the missing ring, not the query
+    full = render_query(town, Pose2D(203.0, 196.0, 0.7), EgoFrame((200, 200), 0.5))
+    found = r.retrieve(full, r.view(map_index, grid))
+    assert found.ok and np.hypot(found.best.pose.x - 203.0, found.best.pose.y - 196.0) < 1.0

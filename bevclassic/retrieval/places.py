@@ -24,7 +24,7 @@ the coarse matched filter then scores a few metres around each place at only its
 headings (:func:`heading_indices`, :func:`local_matched_filter`) instead of all of them.
 How the retriever uses them, one query at a time, is :mod:`~bevclassic.retrieval.place_search`:
 it scores the best pairs again at the fine level, because the 4 m filter ranks a city's
-look-alikes above the truth and the 2 m masked NCC much less often.
+look-alikes above the truth far more often than the 2 m masked NCC does.
 """
 from __future__ import annotations
 

@@ -10,7 +10,9 @@
    0, 90, 180 and 270 deg. Boundaries are
    softened more here (``coarse_edge_sigma_m``) than at the fine level: with sharp
    boundaries a 4 m / 10 deg lattice steps over the true peak
-   (``eval/results/retrieval_notes.md``).
+   (``eval/results/retrieval_notes.md``). On a map of at least ``place_search_min_km2``
+   only the surroundings of a few of its places are correlated instead, and their best
+   pairs go to step 3 (:mod:`~bevclassic.retrieval.place_search`).
 2. **Peaks**: the best ``peaks`` positions of the max-over-heading surface, at least
    ``nms_radius_m`` apart, each with its ``headings_per_peak`` best headings (a
    symmetric junction keeps both of its 180 / 90 deg readings).
@@ -69,7 +71,7 @@ from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
 from . import places as P
-from .place_search import PlaceSearch, world_pairs
+from .place_search import PlaceSearch
 from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rspectrum
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
 from .correlation import MAX_ROTATIONS, build_candidates, default_channels
@@ -575,7 +577,11 @@ class PyramidRetriever:
         sep = math.radians(cfg.heading_separation_deg)
         reach, rescored, search = cfg.fine_search_m, False, None
         if index.places is not None:
-            pairs, surface, coarse_cells, search = self._place_pairs(qc, qf, index, pc, weights, active, support)
+            search = self._place_search(qc, qf, index, pc, weights, active, support)
+            if search is None:  # nothing to search around: no pairs, every cell unscored
+                pairs, surface, coarse_cells = [], None, np.full(pc.grid.shape, -np.inf)
+            else:
+                pairs, surface, coarse_cells = list(search.pairs), search.surface, search.coarse_cells
             if cfg.place_rescore_pairs > 0:
                 reach, rescored = cfg.place_refine_search_m, True
         else:
@@ -602,8 +608,7 @@ class PyramidRetriever:
             out = self._refine(query, qf, qz0, index, pc, merged, surface, coarse_cells, weights, active, support,
                                sep, search_m=reach, rescored=rescored, memo=memo)
         out.debug["place_second_pass"] = second
-        # the extra pairs competed with the first pass's for the refine's max_pairs
-        out.debug["place_search"] = dict(search.trace, second_pairs=world_pairs(pc, extra))
+        out.debug["place_search"] = search.trace  # with the second pass's pairs
         return out
 
     def _exhaustive_pairs(self, qc, index: PyramidIndex, pc, weights, active, support):
@@ -636,35 +641,27 @@ class PyramidRetriever:
                 pairs.append((s, i, j, yaw))
         return pairs, surface, coarse_cells
 
-    def _place_pairs(self, qc, qf, index: PyramidIndex, pc, weights, active, support):
+    def _place_search(self, qc, qf, index: PyramidIndex, pc, weights, active, support) -> PlaceSearch | None:
         """The place search's first pass (:class:`~.place_search.PlaceSearch`): the coarse matched
         filter around the places whose ring descriptors are nearest the query's, its best pairs
-        scored again by the fine level's masked NCC (:meth:`_rescore_pairs`).
-
-        Returns (pairs, surface, cell scores, search): ``search`` holds the query's trace and gives
-        the second pass its deeper pairs; None when the query has no descriptor."""
+        scored again by the fine level's masked NCC (:meth:`_rescore_pairs`; not with
+        ``place_rescore_pairs`` 0). None when the query has no descriptor or the map no places."""
         cfg = self.config
-        # the 4 m surface only gives unrescored pairs their sub-pixel start (the rescored ones
-        # start from their 2 m pose), so with the rescore it is not built (a whole map's canvas;
-        # debug["coarse_surface"] is then None, the cell scores are pooled from the places)
-        surface = np.full(pc.shape, -np.inf, np.float32) if cfg.place_rescore_pairs == 0 else None
         qd = P.query_descriptor(qc, index.places, self.specs, radius_m=cfg.radius_m,
                                 min_coverage=cfg.place_min_coverage)
         if qd.rings == 0 or len(index.places.xy) == 0:
-            return [], surface, np.full(pc.grid.shape, -np.inf), None
-        sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
+            return None
+        yaws = C.yaw_grid(cfg.coarse_rotations)
         radii, groups = support
-        vals, wts = self._turned_templates(qc, C.yaw_grid(cfg.coarse_rotations), resolution=cfg.coarse_resolution,
-                                           size=sc)
+        vals, wts = self._turned_templates(qc, yaws, resolution=cfg.coarse_resolution,
+                                           size=F.template_size(cfg.coarse_resolution, cfg.radius_m))
         vals, wts = F.apply_support(vals, wts, radii, groups, resolution=cfg.coarse_resolution)
         q = _matched_templates(vals, wts, weights, active, groups)
 
         def rescore(pairs, limit=None):
             return self._rescore_pairs(qf, index, pc, pairs, weights, active, support, limit=limit)
 
-        search = PlaceSearch(cfg, index, pc, qd, q, rescore if cfg.place_rescore_pairs > 0 else None)
-        pairs, coarse_cells = search.first_pass(surface)
-        return pairs, surface, coarse_cells, search
+        return PlaceSearch(cfg, index, pc, qd, q, yaws, rescore)
 
     def _rescore_pairs(self, qf, index: PyramidIndex, pc, pairs, weights, active, support, *,
                        limit: int | None = None):
