@@ -278,12 +278,15 @@ class PyramidRetriever:
         fine_wide_search_m: float = 8.0
         #: centre the fine search on the coarse peak refined by parabola (sub-cell of 4 m)
         coarse_subpixel: bool = False
-        peaks: int = 20
+        #: coarse peaks kept (with ``headings_per_peak`` headings each) and the most of those pairs
+        #: refined: with 20 / 20 the truth of a noisy or hard query was often not among them
+        #: (``eval/results/retrieval_notes.md``, session 16)
+        peaks: int = 40
         nms_radius_m: float = 12.0
         headings_per_peak: int = 2
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
-        max_pairs: int = option(20, ge=1)
+        max_pairs: int = option(40, ge=1)
         #: pairs whose coarse score is below this fraction of the best pair's are not searched:
         #: they are scored at their coarse pose only (which keeps their cells' fine scores,
         #: and so the margin, on the refined scale); 0: every pair is searched. After the place
