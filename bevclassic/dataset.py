@@ -30,7 +30,8 @@ from ._io import json_loads, listing, load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
-from .raster import CLASSES, BEVRaster, MapRaster, check_raster_size, read_bitmask_png, write_bitmask_png
+from .raster import (_PNG_COLOR, CLASSES, BEVRaster, MapRaster, check_raster_size, read_bitmask_png,
+                     write_bitmask_png)
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
@@ -304,7 +305,6 @@ def _check_sensors(s, *, file, line):
 #: the largest first map whose class bits :meth:`Dataset.preflight` decodes (transient, ~7 B/px)
 PREFLIGHT_MAP_PX = 16_000_000
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_COLOR = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
 
 
 def _is_png(path: Path) -> bool:

@@ -281,9 +281,15 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
     where = dict(file=file_for_errors or path, line=line, key=key)
     if not path.is_file():
         raise InputError(f"raster file not found: {path}", **where)
-    size = _png_size(path)
-    if size is not None:
-        check_raster_size(size, n_classes + 1, 1.0, what=f"bitmask {path}", **where)
+    ihdr = _png_ihdr(path)
+    if ihdr is not None:
+        h, w, depth, color = ihdr
+        # the decoder scales a 1/2/4-bit grey value up to 8 bits (4-bit 1 -> 17 = bits 0 and 4: drivable_area
+        # read as drivable_area + carpark_area, silently) and turns a palette into colour: the header decides
+        if depth != 8 or color != 0:
+            raise InputError(f"{path} must be a single-channel 8-bit PNG bitmask, got "
+                             f"{_PNG_COLOR.get(color, f'colour type {color}')} at {depth} bit", **where)
+        check_raster_size((h, w), n_classes + 1, 1.0, what=f"bitmask {path}", **where)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"cannot decode image {path} (not a PNG?)", **where)
@@ -295,13 +301,16 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
     return decode_bitmask(img, n_classes)
 
 
-def _png_size(path: Path) -> tuple[int, int] | None:
-    """(H, W) from a PNG's IHDR chunk without decoding it (None when not a PNG)."""
+_PNG_COLOR = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
+
+
+def _png_ihdr(path: Path) -> tuple[int, int, int, int] | None:
+    """(H, W, bit depth, colour type) from a PNG's IHDR chunk without decoding it (None when not a PNG)."""
     with open(path, "rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        head = f.read(26)
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
         return None
-    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big"), head[24], head[25]
 
 
 def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
