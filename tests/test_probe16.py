@@ -52,3 +52,35 @@ def test_a_query_png_of_4_or_1_bit_is_refused_naming_line_key_and_depth(tmp_path
     assert len(errors) == 2, errors
     assert "samples.jsonl:1, key 'query'" in errors[0] and "8-bit PNG bitmask, got grayscale at 4 bit" in errors[0]
     assert "samples.jsonl:2, key 'query'" in errors[1] and "at 1 bit" in errors[1]
+
+
+# --- a .pcd whose FIELDS name a column twice, or whose ascii rows hold a word, is refused ------------
+def _pcd_text(fields: str, rows: list[str]) -> str:
+    k = len(fields.split())
+    return (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {fields}\nSIZE {' '.join(['4'] * k)}\nTYPE {' '.join(['F'] * k)}\n"
+            f"COUNT {' '.join(['1'] * k)}\nWIDTH {len(rows)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+            f"POINTS {len(rows)}\nDATA ascii\n" + "\n".join(rows) + "\n")
+
+
+def test_a_pcd_with_a_field_named_twice_or_a_word_in_its_data_names_line_and_key(tmp_path):
+    from bevclassic.lidar.io import read_point_cloud
+
+    rng = np.random.default_rng(0)
+    rows = [f"{x:.3f} {y:.3f} -1.8 {i:.1f}" for x, y, i in zip(*rng.uniform(-30, 30, (2, 200)),
+                                                              rng.uniform(0, 100, 200))]
+    # "x y z z": open3d kept the last z, so the intensity column (0-100) became the height
+    (tmp_path / "dup.pcd").write_text(_pcd_text("x y z z", rows))
+    with pytest.raises(InputError) as e:
+        read_point_cloud(tmp_path / "dup.pcd")
+    assert "dup.pcd:3, key 'FIELDS'" in str(e.value) and "['z'] named twice" in str(e.value)
+    # a torn or hand-edited row: open3d read "zz" as 0.0 (the point 1.8 m above the ground)
+    bad = rows[:5] + ["1.0 2.0 zz 4.0"] + rows[6:]
+    (tmp_path / "word.pcd").write_text(_pcd_text("x y z intensity", bad))
+    with pytest.raises(InputError) as e:
+        read_point_cloud(tmp_path / "word.pcd")
+    assert "word.pcd:17, key 'DATA'" in str(e.value) and "'1.0 2.0 zz 4.0'" in str(e.value)
+    # nan / inf are numbers (dropped and counted as before), and so is an exponent
+    ok = rows[:5] + ["nan 2.0 -1.8 4.0", "1e1 -2E+0 -1.8 inf"] + rows[7:]
+    (tmp_path / "ok.pcd").write_text(_pcd_text("x y z intensity", ok))
+    pytest.importorskip("open3d")
+    assert read_point_cloud(tmp_path / "ok.pcd").n_dropped == 2

@@ -443,6 +443,9 @@ _INTENSITY_FIELDS = ("intensity", "reflectance")
 _RING_FIELDS = ("ring", "laser_number")
 _PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
 _HEADER_MAX_BYTES = 1 << 16
+#: the bytes of ascii numbers (digits, sign, point, exponent, nan, inf, infinity): a row holding others
+#: has a token that is no number
+_ASCII_NUMBER_BYTES = b"0123456789+-.eEnNaAiIfFtTyY"
 
 
 def _header_lines(path: Path, last: bytes) -> tuple[list[tuple[int, str]], int]:
@@ -505,6 +508,9 @@ def _pcd_points(path: Path) -> int:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"no {missing} in FIELDS {names}", file=path, line=line, key="FIELDS")
+    twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # "_": PCL's padding
+    if twice:  # open3d keeps the last of them: "x y z z" read the intensity column as z
+        raise InputError(f"field(s) {twice} named twice in FIELDS {names}", file=path, line=line, key="FIELDS")
     data_line, data = field("DATA")
     kind = data[0].lower() if data else ""
     record = sum(s * c for s, c in zip(sizes, counts))
@@ -520,6 +526,9 @@ def _pcd_points(path: Path) -> int:
                     continue
                 if len(tokens) != per_row:
                     raise InputError(f"{len(tokens)} values where FIELDS x COUNT gives {per_row}",
+                                     file=path, line=number, key="DATA")
+                if raw.translate(None, _ASCII_NUMBER_BYTES).strip():  # open3d reads "zz" as 0.0, silently
+                    raise InputError(f"not a number in {raw.decode('ascii', errors='replace').strip()[:80]!r}",
                                      file=path, line=number, key="DATA")
                 rows += 1
         got = f"{rows} rows"
@@ -575,9 +584,13 @@ def _ply_points(path: Path) -> int:
     v = names.index("vertex")
     _, n, line, props = elements[v]
     _check_points(n, path, "element vertex", line=line)
-    missing = [c for c in "xyz" if c not in [p[0] for p in props if p]]
+    pnames = [p[0] for p in props if p]
+    missing = [c for c in "xyz" if c not in pnames]
     if missing:
         raise InputError(f"vertex has no {missing} property", file=path, line=line, key="element vertex")
+    twice = sorted({q for q in pnames if pnames.count(q) > 1})  # as a .pcd's FIELDS: one column each
+    if twice:
+        raise InputError(f"vertex property(ies) {twice} named twice", file=path, line=line, key="element vertex")
     before = elements[:v + 1]
     if any(p is None for e in before for p in e[3]):
         return n  # a list property before the vertices: sizes vary, nothing to check against
