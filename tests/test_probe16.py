@@ -84,3 +84,17 @@ def test_a_pcd_with_a_field_named_twice_or_a_word_in_its_data_names_line_and_key
     (tmp_path / "ok.pcd").write_text(_pcd_text("x y z intensity", ok))
     pytest.importorskip("open3d")
     assert read_point_cloud(tmp_path / "ok.pcd").n_dropped == 2
+
+
+def test_reading_a_pcd_open3d_cannot_parse_prints_nothing(tmp_path, capfd):
+    pytest.importorskip("open3d")
+    from bevclassic.lidar.io import read_point_cloud
+
+    rows = [f"{x:.1f} {x:.1f} -1.8 1.0" for x in np.linspace(-20, 20, 200)]
+    # lower-case keywords pass our header check (keys are compared in capitals) but not open3d's parser,
+    # which printed two "[Open3D WARNING] ..." lines to stdout: into a script's JSON output
+    (tmp_path / "lower.pcd").write_text(_pcd_text("x y z intensity", rows).lower())
+    with pytest.raises(InputError, match="open3d read 0 points where the header declares 200"):
+        read_point_cloud(tmp_path / "lower.pcd")
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""

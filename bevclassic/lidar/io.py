@@ -427,11 +427,16 @@ def _read_open3d(path: Path, fmt: str):
     # data first; the tensor reader keeps every field (the legacy one drops intensity)
     n = _pcd_points(path) if fmt == "pcd" else _ply_points(path)
     o3d = require("open3d")
-    cloud = o3d.t.io.read_point_cloud(str(path), format=fmt)
+    # open3d prints its warnings to stdout ("[Open3D WARNING] Read PCD failed: unable to parse header."), and
+    # the library never prints: what they say is raised below
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        cloud = o3d.t.io.read_point_cloud(str(path), format=fmt)
     fields = {name: cloud.point[name].numpy() for name in cloud.point}
     xyz = fields.get("positions", np.zeros((0, 3)))
     if len(xyz) != n:
-        raise InputError(f"open3d read {len(xyz)} points where the header declares {n}", file=path)
+        why = " (open3d could not parse its header: keywords in capitals, as FIELDS, POINTS, DATA?)" \
+            if not len(xyz) and fmt == "pcd" else ""
+        raise InputError(f"open3d read {len(xyz)} points where the header declares {n}{why}", file=path)
     inten = next((fields[k] for k in _INTENSITY_FIELDS if k in fields), None)
     ring = next((fields[k] for k in _RING_FIELDS if k in fields), None)
     # an rgb/colors field is colour, not return intensity: it is not used
