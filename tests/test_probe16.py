@@ -98,3 +98,29 @@ def test_reading_a_pcd_open3d_cannot_parse_prints_nothing(tmp_path, capfd):
         read_point_cloud(tmp_path / "lower.pcd")
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+# --- a GeoJSON in a projected CRS of feet is scaled to metres; a geocentric one is refused ----------
+def _fc(crs: str, coords) -> dict:
+    return {"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": crs}},
+            "features": [{"type": "Feature", "properties": {"layer": "drivable_area"},
+                          "geometry": {"type": "Polygon", "coordinates": [coords]}}]}
+
+
+def test_geojson_in_a_crs_of_feet_is_scaled_to_metres_and_a_geocentric_crs_is_refused(tmp_path):
+    pytest.importorskip("pyproj")
+    from bevclassic.vector.geojson import read_geojson
+
+    sq = [[0, 0], [1000, 0], [1000, 1000], [0, 1000], [0, 0]]
+    p = tmp_path / "ny.geojson"  # NAD83 / New York Long Island (ftUS): 1000 ft = 304.8 m, read as 1000 m
+    p.write_text(json.dumps(_fc("EPSG:2263", sq)))
+    vm = read_geojson(p)
+    x0, y0, x1, y1 = vm.features[0].geometry.bounds
+    assert (x1 - x0, y1 - y0) == pytest.approx((304.8006, 304.8006), abs=1e-3)
+    assert any("US survey foot scaled to metres" in n for n in vm.notes)
+    p.write_text(json.dumps(_fc("EPSG:32632", sq)))  # metres: as given
+    assert read_geojson(p).features[0].geometry.bounds == (0.0, 0.0, 1000.0, 1000.0)
+    p.write_text(json.dumps(_fc("EPSG:4978", sq)))  # Earth-centred X, Y, Z: was read as map metres
+    with pytest.raises(InputError) as e:
+        read_geojson(p)
+    assert "ny.geojson, key 'crs'" in str(e.value) and "is geocentric" in str(e.value)

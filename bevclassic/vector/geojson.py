@@ -14,7 +14,9 @@ files (the nuScenes ones) hold metres in a local frame. Which one a file holds i
 by ``wgs84`` (True / False), else by a ``crs`` member (a geographic CRS such as
 ``urn:ogc:def:crs:OGC:1.3:CRS84`` or ``EPSG:4326`` -> degrees; Web Mercator
 ``EPSG:3857`` -> unprojected to degrees first, its "metres" are not ground metres;
-any other projected CRS, e.g. a UTM zone -> metres as given), else by the coordinate
+any other projected CRS, e.g. a UTM zone -> metres as given, or scaled to metres when
+its unit is another, as the US survey foot of State Plane zones; a geocentric or
+vertical CRS is refused), else by the coordinate
 ranges (:func:`bevclassic.geodesy.looks_like_lonlat`: all within +-180/+-90 and
 spanning at most 5 units). Degrees are projected with :mod:`bevclassic.geodesy` (UTM of
 the map centre minus a whole-km offset; frame ``geojson:<stem>:utm32N-(...)``) and the
@@ -191,7 +193,17 @@ def _projector(d, items, path, wgs84):
             if len(a):
                 lon, lat = pre.transform(a[:, 0], a[:, 1])
                 a = np.c_[lon, lat]
+        elif not crs.is_projected:  # geocentric X/Y/Z, a vertical datum: no map plane to read x, y in
+            kind = "geocentric" if crs.is_geocentric else "vertical" if crs.is_vertical else "not projected"
+            raise InputError(f"coordinate reference system {crs_name!r} ({crs.name}) is {kind}: its x, y are "
+                             f"no map plane; reproject the file to a projected CRS (e.g. a UTM zone) or to "
+                             f"longitude/latitude", file=path, key="crs")
         else:
+            unit = crs.axis_info[0]
+            if abs(unit.unit_conversion_factor - 1.0) > 1e-12:  # a State Plane zone in US survey feet
+                return _scaled(unit.unit_conversion_factor), (
+                    f"crs {crs_name}: coordinates in {unit.unit_name} scaled to metres "
+                    f"(x {unit.unit_conversion_factor:.10g})")
             wgs84, how = False, f"crs {crs_name}: coordinates read as metres as given"
     elif wgs84 is None:
         wgs84 = looks_like_lonlat(a)
@@ -216,6 +228,17 @@ def _projector(d, items, path, wgs84):
     project.name = proj.name
     project.projection = proj
     return project, how
+
+
+def _scaled(factor: float):
+    """Nested coordinate lists multiplied by ``factor`` (metres per unit of a projected CRS)."""
+    def project(c):
+        if c and isinstance(c[0], (int, float)):
+            return [float(v) * factor for v in c[:2]]
+        return [project(x) for x in c]
+    project.name = f"x{factor:.10g}"
+    project.projection = None
+    return project
 
 
 def write_geojson(vmap: VectorMap, path: str | Path) -> Path:
