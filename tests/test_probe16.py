@@ -124,3 +124,29 @@ def test_geojson_in_a_crs_of_feet_is_scaled_to_metres_and_a_geocentric_crs_is_re
     with pytest.raises(InputError) as e:
         read_geojson(p)
     assert "ny.geojson, key 'crs'" in str(e.value) and "is geocentric" in str(e.value)
+
+
+@pytest.mark.parametrize("props, key, text", [
+    ({"layer": "divider", "dashed": "false"}, "features[1].properties.dashed", "must be true or false, got 'false'"),
+    ([1], "features[1].properties", "must be an object (or null), got list"),
+    ({"layer": ["divider"]}, "features[1].properties.layer", "must be a class name"),
+])
+def test_geojson_properties_of_the_wrong_type_are_named_not_read_as_true_or_a_traceback(tmp_path, props, key, text):
+    from bevclassic.vector.geojson import read_geojson
+
+    sq = [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]
+    d = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"}, "geometry": {"type": "Polygon", "coordinates": sq}},
+        {"type": "Feature", "properties": props, "geometry": {"type": "LineString", "coordinates": [[10, 50], [90, 50]]}}]}
+    p = tmp_path / "m.geojson"
+    p.write_text(json.dumps(d))
+    with pytest.raises(InputError) as e:  # "false": bool("false") drew the solid line dashed
+        read_geojson(p)
+    assert f"m.geojson, key '{key}'" in str(e.value) and text in str(e.value)
+    d["features"][1]["properties"] = {"layer": "divider", "dashed": 0}  # 0 / 1 of a GIS export: read
+    p.write_text(json.dumps(d))
+    assert read_geojson(p).features[1].dash_m is None
+    d["crs"] = {"type": "name", "properties": [1]}  # an AttributeError traceback
+    p.write_text(json.dumps(d))
+    with pytest.raises(InputError, match="key 'crs': unknown coordinate reference system"):
+        read_geojson(p)

@@ -96,8 +96,14 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         if not isinstance(feat, Mapping) or not isinstance(feat.get("geometry"), Mapping):
             raise InputError("a Feature needs a geometry object", file=path, key=f"{key}.geometry")
         props = feat.get("properties") or {}
+        if not isinstance(props, Mapping):
+            raise InputError(f"must be an object (or null), got {type(props).__name__}", file=path,
+                             key=f"{key}.properties")
         fid = str(feat.get("id", props.get("id", key)))
         raw = props.get(class_property)
+        if isinstance(raw, (list, dict)):
+            raise InputError(f"must be a class name, got {raw!r:.60}", file=path,
+                             key=f"{key}.properties.{class_property}")
         cls = cmap.get(raw) if raw is not None else default_class
         if cls is None:
             if raw is None:
@@ -126,7 +132,12 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                     features.append(f)
         else:
             parts = [coords] if gtype == "LineString" else coords
-            dashed = bool(props.get("dashed", False))
+            dashed = props.get("dashed")
+            # bool("false") is True: a GIS export's text "false" drew a solid line dashed
+            if dashed not in (None, True, False, 0, 1):
+                raise InputError(f"must be true or false, got {dashed!r:.40}", file=path,
+                                 key=f"{key}.properties.dashed")
+            dashed = bool(dashed)
             for j, pts in enumerate(parts):
                 features.append(make_line(pts, id=fid if gtype == "LineString" else f"{fid}[{j}]", cls=cls,
                                           width_m=props.get("width_m"), dash_m=dash_m if dashed else None,
@@ -159,7 +170,11 @@ def _crs_name(d) -> str | None:
     crs = d.get("crs")
     if crs is None:
         return None
-    name = crs.get("properties", {}).get("name") if isinstance(crs, Mapping) else crs
+    if isinstance(crs, Mapping):
+        props = crs.get("properties")  # {"properties": [..]} was an AttributeError traceback
+        name = props.get("name") if isinstance(props, Mapping) else None
+    else:
+        name = crs
     if not isinstance(name, str) or not name:
         return "?"
     return name
