@@ -91,7 +91,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
              resolution: float | None = None, bounds: Sequence[float] | None = None,
              query_resolution: float = 0.5, query_valid: np.ndarray | None = None,
              classes: Sequence[str] = CLASSES, window: Sequence[float] | None = None,
-             grid_cells: int = 10, preset: str = "fast", overrides: Mapping | None = None,
+             grid_cells: int = 10, preset: str | Mapping = "fast", overrides: Mapping | None = None,
              localizer=None):
     """Localize one BEV query on a map: the whole pipeline in one call.
 
@@ -105,7 +105,8 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         The search region in world metres (default: the whole map), cut into
         ``grid_cells x grid_cells`` cells for the coarse stage.
     preset, overrides :
-        The localizer configuration (:func:`bevclassic.presets.resolve`), used when no
+        The localizer configuration (:func:`bevclassic.presets.resolve`: a preset name, a
+        JSON file or a mapping such as ``bc.preset("accurate")``), used when no
         ``localizer`` is given.
     localizer : Localizer, optional
         Reuse one across calls (its stages are built once).

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 from pathlib import Path
 from typing import Mapping
 
@@ -94,11 +95,13 @@ def preset(name: str) -> dict:
     return copy.deepcopy(PRESETS[name])
 
 
-def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -> tuple[str, dict]:
-    """Preset name or JSON file -> (label, mapping with ``overrides`` deep-merged).
+def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
+            overrides: Mapping | None = None) -> tuple[str, dict]:
+    """Preset name, JSON file or mapping of options -> (label, mapping with ``overrides`` deep-merged).
 
     The JSON file holds localizer options (as ``eval/presets/*.json``) or is a run folder's
-    ``config.json``, whose resolved localizer (and preset name) it takes.
+    ``config.json``, whose resolved localizer (and preset name) it takes. A mapping is such
+    options itself (``bc.preset("accurate")``, maybe edited), labelled "custom".
 
     The mapping is checked by building a :class:`~bevclassic.localizer.LocalizerConfig`,
     so an unknown key raises here, before any work starts.
@@ -106,8 +109,13 @@ def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -
     from .localizer import LocalizerConfig
 
     name_or_file = name_or_file or DEFAULT_PRESET
-    path = Path(name_or_file)
-    if name_or_file.endswith(".json"):
+    if isinstance(name_or_file, Mapping):  # bc.localize(preset=bc.preset("accurate")) was a TypeError
+        base, label = name_or_file, "custom"
+    elif not isinstance(name_or_file, (str, os.PathLike)):
+        raise ConfigError(f"a preset is a name ({', '.join(PRESETS)}), a JSON file or a mapping of localizer "
+                          f"options, got {type(name_or_file).__name__} {name_or_file!r:.40}")
+    elif os.fspath(name_or_file).endswith(".json"):  # a Path had no .endswith: an AttributeError
+        path = Path(name_or_file)
         if not path.is_file():
             raise ConfigError(f"preset file not found: {path}")
         base = load_config_json(path)
@@ -115,13 +123,13 @@ def resolve(name_or_file: str | None = None, overrides: Mapping | None = None) -
             raise ConfigError(f"{path}: a preset file must be a JSON object of localizer options, got "
                               f"{type(base).__name__}")
         label = path.stem
-        if isinstance(base.get("localizer"), Mapping) and "dataset" in base:
-            # a run folder's config.json: its resolved localizer reproduces that run
-            label = base["preset"] if isinstance(base.get("preset"), str) else label
-            base = base["localizer"]
     else:
-        base = preset(name_or_file)
-        label = name_or_file
+        base = preset(os.fspath(name_or_file))
+        label = os.fspath(name_or_file)
+    if isinstance(base.get("localizer"), Mapping) and "dataset" in base:
+        # a run folder's config.json: its resolved localizer reproduces that run
+        label = base["preset"] if isinstance(base.get("preset"), str) else label
+        base = base["localizer"]
     if overrides is not None and not isinstance(overrides, Mapping):  # a list of "k=v" strings, the CLI's form
         raise ConfigError(f"overrides must be a mapping of dotted keys to values (e.g. {{'frames': 2}}), got "
                           f"{type(overrides).__name__} {overrides!r:.60}")

@@ -150,3 +150,33 @@ def test_geojson_properties_of_the_wrong_type_are_named_not_read_as_true_or_a_tr
     p.write_text(json.dumps(d))
     with pytest.raises(InputError, match="key 'crs': unknown coordinate reference system"):
         read_geojson(p)
+
+
+# --- bc.localize(preset=...) takes what bc.preset returns, and a Path -----------------------------
+def test_localize_takes_a_preset_mapping_or_a_path_and_names_a_wrong_type():
+    import bevclassic as bc
+    from bevclassic.errors import ConfigError
+    from bevclassic.presets import resolve
+
+    cfg = bc.preset("accurate")
+    cfg["frames"] = 2  # a researcher's edited baseline: was "expected str, bytes or os.PathLike ..., not dict"
+    label, resolved = resolve(cfg, {"top_k": 3})
+    assert label == "custom" and resolved["frames"] == 2 and resolved["top_k"] == 3
+    assert resolved["aligner"]["name"] == "ecc"
+    from pathlib import Path
+
+    mirror = Path(__file__).resolve().parents[1] / "eval" / "presets" / "accurate.json"
+    assert resolve(mirror) == ("accurate", resolve("accurate")[1])  # a Path: was an AttributeError
+    with pytest.raises(ConfigError, match="a preset is a name .* got int 5"):
+        resolve(5)
+    # the whole call, on a map of one road: the mapping is used (ecc refines: the accurate preset's aligner)
+    m = np.zeros((6, 400, 400), bool)
+    m[0, 190:210, :] = True
+    m[0, :, 100:115] = True
+    m[0, :, 300:312] = True
+    m[2, 185:190, :] = True
+    world = bc.MapRaster(m, bc.CLASSES, bc.MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
+    truth = bc.Pose2D(60.0, 100.0, 0.3)
+    q = bc.render_query(world, truth)
+    r = bc.localize(q, world, window=(0, 0, 200, 200), grid_cells=4, preset=bc.preset("accurate"))
+    assert r.ok and np.hypot(r.pose.x - truth.x, r.pose.y - truth.y) < 2.0
