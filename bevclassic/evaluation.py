@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import sys
 import time
@@ -394,10 +395,13 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
     map_indexed = supports_map_index(Localizer(cfg).retriever)
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
+    # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too (it was refused)
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 0):
         raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    if isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
+    limit = None if limit is None else int(limit)
+    workers = int(workers)
     check_limits()  # a bad limit in the environment: one error here, not every sample's
     out = Path(out)
     ds = Dataset(dataset_dir, allow_outside=allow_outside_paths)

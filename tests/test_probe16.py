@@ -180,3 +180,18 @@ def test_localize_takes_a_preset_mapping_or_a_path_and_names_a_wrong_type():
     q = bc.render_query(world, truth)
     r = bc.localize(q, world, window=(0, 0, 200, 200), grid_cells=4, preset=bc.preset("accurate"))
     assert r.ok and np.hypot(r.pose.x - truth.x, r.pose.y - truth.y) < 2.0
+
+
+# --- bc.evaluate takes numpy whole numbers for limit and workers ------------------------------------
+def test_evaluate_takes_a_numpy_whole_number_as_limit_and_workers(tmp_path):
+    import bevclassic as bc
+    from bevclassic.errors import ConfigError
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=32, samples=2, town_size_m=800.0)
+    n = np.int64(1)  # e.g. len(ids) // 2 over a numpy array: "limit must be a whole number ..., got np.int64(1)"
+    run = bc.evaluate(tmp_path / "d", tmp_path / "r", limit=n, workers=np.int32(1), plots=False)
+    assert run.metrics["n_samples"] == 1
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["limit"] == 1  # an int in the record
+    with pytest.raises(ConfigError, match="limit must be a whole number"):
+        bc.evaluate(tmp_path / "d", tmp_path / "r2", limit=np.float64(1.0), plots=False)
