@@ -314,7 +314,16 @@ def parse_overrides(items: list[str] | None) -> dict:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {item!r} conflicts with an earlier one")
-        node[parts[-1]] = _parse_value(text, key.strip())
+        value, last = _parse_value(text, key.strip()), parts[-1]
+        earlier = node.get(last)
+        # a later object merges into the earlier keys: `a.options.x=1 --set a.options={"y": 2}` dropped x
+        # without a word; a plain value in place of earlier keys is a conflict, as the other order is
+        if isinstance(earlier, dict) and isinstance(value, dict):
+            value = apply_overrides(earlier, value)
+        elif isinstance(earlier, dict) and earlier:
+            raise ConfigError(f"override {item!r} conflicts with an earlier one (it would replace "
+                              f"{key.strip()}.{sorted(earlier)[0]} ...)")
+        node[last] = value
     return out
 
 

@@ -195,3 +195,17 @@ def test_evaluate_takes_a_numpy_whole_number_as_limit_and_workers(tmp_path):
     assert json.loads((tmp_path / "r" / "config.json").read_text())["limit"] == 1  # an int in the record
     with pytest.raises(ConfigError, match="limit must be a whole number"):
         bc.evaluate(tmp_path / "d", tmp_path / "r2", limit=np.float64(1.0), plots=False)
+
+
+# --- a later --set object merges into the earlier keys instead of dropping them ----------------------
+def test_a_later_set_of_an_object_keeps_the_earlier_keys_and_a_plain_value_over_them_is_a_conflict():
+    from bevclassic.config import parse_overrides
+    from bevclassic.errors import ConfigError
+    from bevclassic.presets import resolve
+
+    o = parse_overrides(["retriever.options.coarse_rotations=72", 'retriever.options={"supersample": 2}'])
+    assert o == {"retriever": {"options": {"coarse_rotations": 72, "supersample": 2}}}  # 72 was dropped
+    assert resolve("fast", o)[1]["retriever"]["options"] == {"coarse_rotations": 72, "supersample": 2}
+    assert parse_overrides(["frames=2", "frames=3"]) == {"frames": 3}  # a plain value: the last wins
+    with pytest.raises(ConfigError, match="'aligner=5' conflicts with an earlier one"):
+        parse_overrides(["aligner.name=orb", "aligner=5"])  # the other order already said so
