@@ -209,3 +209,22 @@ def test_a_later_set_of_an_object_keeps_the_earlier_keys_and_a_plain_value_over_
     assert parse_overrides(["frames=2", "frames=3"]) == {"frames": 3}  # a plain value: the last wins
     with pytest.raises(ConfigError, match="'aligner=5' conflicts with an earlier one"):
         parse_overrides(["aligner.name=orb", "aligner=5"])  # the other order already said so
+
+
+# --- a file of no map format says so, instead of "malformed JSON" -----------------------------------
+def test_a_map_file_of_no_known_format_is_named_as_such_not_as_malformed_json(tmp_path):
+    import cv2
+
+    from bevclassic.vector import read_vector_map
+
+    (tmp_path / "roads.shp").write_bytes(b"\x00\x00\x27\x0a" + bytes(96))  # a shapefile
+    cv2.imwrite(str(tmp_path / "town.png"), np.zeros((8, 8), np.uint8))  # a base map raster
+    for name in ("roads.shp", "town.png"):
+        with pytest.raises(InputError) as e:  # was "roads.shp:1: malformed JSON (Expecting value ...)"
+            read_vector_map(tmp_path / name)
+        assert f"{name}: cannot tell the map format from the file" in str(e.value)
+        assert "--format nuscenes|geojson|av2|lanelet2|osm" in str(e.value)
+    assert "(a raster" in str(e.value)
+    (tmp_path / "m.json").write_text("{")  # a .json is still read as nuScenes, and named as before
+    with pytest.raises(InputError, match="m.json:1: malformed JSON"):
+        read_vector_map(tmp_path / "m.json")

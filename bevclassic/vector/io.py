@@ -68,7 +68,8 @@ def _is_lanelet2_xml(path: Path, chunk: int = 1 << 22) -> bool:
 def guess_format(path: str | Path) -> str:
     """Format from the file name/content: ``.osm`` holding ``type=lanelet`` relations ->
     lanelet2, other ``.osm`` / ``.osm.bz2`` / ``.osm.gz`` / ``.osm.pbf`` -> osm,
-    ``log_map_archive_*`` -> av2, a JSON with a top-level ``type`` -> geojson, otherwise nuscenes."""
+    ``log_map_archive_*`` -> av2, a JSON with a top-level ``type`` -> geojson, another ``.json``
+    -> nuscenes; any other file raises :class:`InputError` (name the format)."""
     path = Path(path)
     name = path.name.lower()
     if name.endswith(".osm"):
@@ -88,6 +89,12 @@ def guess_format(path: str | Path) -> str:
             return "geojson"
         if '"drivable_areas"' in head or '"lane_segments"' in head or '"pedestrian_crossings"' in head:
             return "av2"
+        if path.suffix.lower() != ".json":  # a shapefile, a raster, notes: was "foo.shp:1: malformed JSON"
+            what = " (a raster: a vector map is drawn into one by `map render`)" if head.startswith(
+                ("\x89PNG", "\ufffdPNG")) or path.suffix.lower() in (".png", ".jpg", ".tif", ".tiff") else ""
+            raise InputError(f"cannot tell the map format from the file{what}: nuScenes, Argoverse 2 and "
+                             f"GeoJSON maps are .json (or .geojson), OpenStreetMap and Lanelet2 maps .osm, "
+                             f".osm.pbf, ...; name the format (--format {'|'.join(READERS)})", file=path)
     return "nuscenes"
 
 
