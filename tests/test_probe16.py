@@ -228,3 +228,26 @@ def test_a_map_file_of_no_known_format_is_named_as_such_not_as_malformed_json(tm
     (tmp_path / "m.json").write_text("{")  # a .json is still read as nuScenes, and named as before
     with pytest.raises(InputError, match="m.json:1: malformed JSON"):
         read_vector_map(tmp_path / "m.json")
+
+
+def test_a_geojson_line_wider_than_any_road_is_refused_not_drawn_wrong(tmp_path):
+    from bevclassic.vector import rasterize, read_vector_map
+    from bevclassic.vector.rasterize import map_frame_for
+
+    def fc(width):
+        return {"type": "FeatureCollection", "features": [
+            {"type": "Feature", "properties": {"layer": "drivable_area"}, "geometry": {
+                "type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}},
+            {"type": "Feature", "properties": {"layer": "divider", "width_m": width},
+             "geometry": {"type": "LineString", "coordinates": [[10, 50], [90, 50]]}}]}
+
+    p = tmp_path / "m.geojson"
+    for width in (350, 1e7):  # centimetres; 1e7 m filled half the band's pixels (int32 overflow), no word
+        p.write_text(json.dumps(fc(width)))
+        with pytest.raises(InputError) as e:
+            read_vector_map(p)
+        assert "m.geojson, key 'features[1]'" in str(e.value) and "more than 100 m" in str(e.value)
+    p.write_text(json.dumps(fc(40)))  # a wide road drawn as a line: read and drawn whole
+    vm = read_vector_map(p)
+    m = rasterize(vm, map_frame_for(vm.bounds, 0.5))
+    assert m.layer("divider")[:, 20:180].all(axis=1).sum() == 80  # 40 m = 80 rows across the 80 m line

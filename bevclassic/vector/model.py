@@ -31,7 +31,7 @@ from ..raster import CLASSES
 
 __all__ = [
     "AreaFeature", "LineFeature", "Feature", "VectorMap", "make_area", "make_area_from_geometry", "make_line",
-    "LINE_WIDTH_M", "AREA_CLASSES", "LINE_CLASSES",
+    "LINE_WIDTH_M", "LINE_MAX_WIDTH_M", "AREA_CLASSES", "LINE_CLASSES",
 ]
 
 #: Classes that are areas in every source (filled polygons).
@@ -42,6 +42,10 @@ LINE_CLASSES = ("stop_line", "divider")
 #: Default painted width in metres when a source gives none: German/US lane lines are
 #: 0.12-0.15 m (thin) / 0.25-0.30 m (thick), a stop line is 0.3-0.5 m.
 LINE_WIDTH_M = {"divider": 0.15, "stop_line": 0.5, "ped_crossing": 0.5}
+#: the widest line read (a GeoJSON ``width_m``), m: wider than any carriageway drawn as one line (OSM's
+#: ``width`` is read up to 40 m). A width in centimetres (350) or millimetres is no road; and a band
+#: past ~1e7 m overflowed the rasterizer's fixed-point polygons (half its pixels drawn, without a word)
+LINE_MAX_WIDTH_M = 100.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -301,7 +305,7 @@ def make_line(points: Sequence, *, id: str, cls: str, width_m: float | None = No
     Raises
     ------
     InputError
-        Fewer than 2 distinct points, NaN coordinates, or a non-positive width.
+        Fewer than 2 distinct points, NaN coordinates, or a width not in (0, LINE_MAX_WIDTH_M].
     """
     src = str(source) if source is not None else None
     a = _coords(points, source=src, key=id, what="polyline")
@@ -310,4 +314,7 @@ def make_line(points: Sequence, *, id: str, cls: str, width_m: float | None = No
     w = LINE_WIDTH_M.get(cls, 0.15) if width_m is None else float(width_m)
     if not (math.isfinite(w) and w > 0):
         raise InputError(f"line width must be positive, got {width_m!r}", file=src, key=id)
+    if w > LINE_MAX_WIDTH_M:
+        raise InputError(f"line width {w:g} m is more than {LINE_MAX_WIDTH_M:g} m, wider than any road: a width "
+                         f"in centimetres or millimetres? (widths are metres)", file=src, key=id)
     return LineFeature(str(id), cls, LineString(a), w, tuple(dash_m) if dash_m else None)
