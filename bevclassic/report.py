@@ -219,17 +219,18 @@ def _check_metrics(m: dict, path: Path) -> None:
 def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     """What makes the rows of :func:`compare_table` not a paired comparison: runs of different
     datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``)."""
-    by_ds: dict[str, list[str]] = {}
+    # by position, not by name: two runs of one name (runs/a/fast, runs/b/fast) were one entry, and a
+    # --limit run beside a full one went without the note
+    by_ds: dict[str, list[tuple[str, object]]] = {}
     for name, _, rec in runs:
-        by_ds.setdefault(str(rec.get("dataset", "?")), []).append(name)
+        by_ds.setdefault(str(rec.get("dataset", "?")), []).append((name, rec.get("limit")))
     notes = []
     if len(by_ds) > 1:
-        parts = "; ".join(f"{', '.join(names)}: {ds}" for ds, names in by_ds.items())
+        parts = "; ".join(f"{', '.join(n for n, _ in named)}: {ds}" for ds, named in by_ds.items())
         notes.append(f"the runs are of different datasets ({parts}): their rows are not a paired comparison")
-    for ds, names in by_ds.items():
-        limits = {name: rec.get("limit") for name, _, rec in runs if name in names}
-        if len(names) > 1 and len(set(limits.values())) > 1:
-            parts = "; ".join(f"{n}: {'all' if v is None else f'limit {v}'}" for n, v in limits.items())
+    for ds, named in by_ds.items():
+        if len({limit for _, limit in named}) > 1:
+            parts = "; ".join(f"{n}: {'all' if v is None else f'limit {v}'}" for n, v in named)
             notes.append(f"the runs of {ds} cover different samples ({parts}): their rows are not a paired "
                          f"comparison")
     return notes

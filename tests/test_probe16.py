@@ -251,3 +251,23 @@ def test_a_geojson_line_wider_than_any_road_is_refused_not_drawn_wrong(tmp_path)
     vm = read_vector_map(p)
     m = rasterize(vm, map_frame_for(vm.bounds, 0.5))
     assert m.layer("divider")[:, 20:180].all(axis=1).sum() == 80  # 40 m = 80 rows across the 80 m line
+
+
+# --- eval-compare: two runs of one folder name keep their "different samples" note -----------------
+def test_eval_compare_of_runs_with_one_folder_name_keeps_the_note_and_tells_them_apart(tmp_path, capsys):
+    import bevclassic as bc
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=2, town_size_m=800.0)
+    bc.evaluate(tmp_path / "d", tmp_path / "full" / "fast", plots=False)
+    bc.evaluate(tmp_path / "d", tmp_path / "quick" / "fast", limit=1, plots=False)
+    capsys.readouterr()
+    a, b = str(tmp_path / "full" / "fast"), str(tmp_path / "quick" / "fast")
+    assert main(["eval-compare", a, b]) == 0
+    out, err = capsys.readouterr()
+    # both rows were "fast", one entry in the note's table: the --limit run went without a word
+    assert f"cover different samples ({a}: all; {b}: limit 1)" in err
+    assert f"| {a} | fast |" in out and f"| {b} | fast |" in out
+    assert main(["eval-compare", a, b, "--names", "x,x"]) == 2
+    assert "--names must name each run once" in capsys.readouterr().err

@@ -37,6 +37,13 @@ def run(args) -> int:
     if len(names) != len(args.runs):
         print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
         return 2
+    if not args.names and len(set(names)) < len(names):  # runs/a/fast, runs/b/fast: rows told apart by path
+        names = [str(r) for r in args.runs]
+    if len(set(names)) < len(names) or not all(names):
+        what = f"--names must name each run once, got {args.names!r}" if args.names else \
+            f"a run folder is given twice ({', '.join(sorted({n for n in names if names.count(n) > 1}))})"
+        print(f"bevclassic eval-compare: error: {what}", file=sys.stderr)
+        return 2
     rows = []
     for name, folder in zip(names, args.runs):
         metrics, record = load_run(folder)
