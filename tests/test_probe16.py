@@ -271,3 +271,35 @@ def test_eval_compare_of_runs_with_one_folder_name_keeps_the_note_and_tells_them
     assert f"| {a} | fast |" in out and f"| {b} | fast |" in out
     assert main(["eval-compare", a, b, "--names", "x,x"]) == 2
     assert "--names must name each run once" in capsys.readouterr().err
+
+
+# --- Lanelet2: what the editor deleted (JOSM's action='delete') is not drawn -------------------------
+def _lanelet_osm(deleted: bool) -> str:
+    nodes, k = [], 1
+    for lat in (49.0, 49.00003, 49.00006):  # three parallel bounds ~3.3 m apart, 150 m long
+        for lon in (8.4, 8.402):
+            nodes.append(f"<node id='{k}' visible='true' lat='{lat}' lon='{lon}' />")
+            k += 1
+    ways = "".join(f"<way id='{10 + i}' visible='true'><nd ref='{2 * i + 1}' /><nd ref='{2 * i + 2}' />"
+                   f"<tag k='type' v='line_thin' /></way>" for i in range(3))
+    act = " action='delete'" if deleted else ""
+    rels = (f"<relation id='20' visible='true'><member type='way' ref='10' role='right' />"
+            f"<member type='way' ref='11' role='left' /><tag k='type' v='lanelet' /><tag k='subtype' v='road' />"
+            f"</relation><relation id='21'{act} visible='true'><member type='way' ref='11' role='right' />"
+            f"<member type='way' ref='12' role='left' /><tag k='type' v='lanelet' /><tag k='subtype' v='road' />"
+            f"</relation>")
+    return f"<?xml version='1.0'?><osm version='0.6' generator='JOSM'>{''.join(nodes)}{ways}{rels}</osm>"
+
+
+def test_lanelet2_skips_what_the_editor_deleted_and_says_so(tmp_path):
+    pytest.importorskip("pyproj")
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / "m.osm"
+    p.write_text(_lanelet_osm(deleted=False))
+    both = read_vector_map(p)
+    assert [f.cls for f in both.features].count("drivable_area") == 2
+    p.write_text(_lanelet_osm(deleted=True))  # JOSM keeps a deletion not yet uploaded, with its members
+    vm = read_vector_map(p)
+    assert [f.id for f in vm.features if f.cls == "drivable_area"] == ["relation 20"]  # 21 was drawn
+    assert any("1 elements deleted in the editor" in n for n in vm.notes)

@@ -65,7 +65,11 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
     except ET.ParseError as e:
         raise InputError(f"malformed OSM XML ({e})", file=path, line=e.position[0]) from None
     ids, lats, lons = [], [], []
+    deleted = 0
     for n in root.iter("node"):
+        if _deleted(n):
+            deleted += 1
+            continue
         try:
             ids.append(n.attrib["id"])
             lats.append(float(n.attrib["lat"]))
@@ -85,6 +89,9 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
 
     ways: dict[str, tuple[dict, list[str]]] = {}
     for w in root.iter("way"):
+        if _deleted(w):
+            deleted += 1
+            continue
         tags = {t.get("k"): t.get("v") for t in w.findall("tag")}
         ways[w.get("id")] = (tags, [nd.get("ref") for nd in w.findall("nd")])
 
@@ -106,6 +113,9 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         skipped[what] = skipped.get(what, 0) + 1
 
     for rel in root.iter("relation"):
+        if _deleted(rel):
+            deleted += 1
+            continue
         tags = {t.get("k"): t.get("v") for t in rel.findall("tag")}
         rtype, sub = tags.get("type"), tags.get("subtype")
         rid = f"relation {rel.get('id')}"
@@ -166,9 +176,17 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
                                       dash_m=_DASH if dashed else None, source=src))
         elif wtype == "zebra_marking":
             features.append(make_line(way_xy(wid, key), id=key, cls="ped_crossing", width_m=0.5, source=src))
+    if deleted:
+        skipped["elements deleted in the editor (action=delete / visible=false)"] = deleted
     notes = tuple(f"skipped {n} {k}" for k, n in sorted(skipped.items()))
     return VectorMap(tuple(features), frame=f"lanelet2:{proj.name}", projection=proj, source=src, repairs=tuple(repairs), notes=notes,
                      lanes=tuple(lanes))
+
+
+def _deleted(element) -> bool:
+    """An element an editor deleted: JOSM saves a deletion not yet uploaded as ``action='delete'``
+    (the map still holds it, with its nodes and tags), OSM history as ``visible='false'``."""
+    return element.get("action") == "delete" or element.get("visible") == "false"
 
 
 def _assemble(outer: list[np.ndarray], inner: list[np.ndarray], *, rid: str, src: str,
