@@ -303,3 +303,25 @@ def test_lanelet2_skips_what_the_editor_deleted_and_says_so(tmp_path):
     vm = read_vector_map(p)
     assert [f.id for f in vm.features if f.cls == "drivable_area"] == ["relation 20"]  # 21 was drawn
     assert any("1 elements deleted in the editor" in n for n in vm.notes)
+
+
+def test_osm_skips_what_the_editor_deleted_and_says_so(tmp_path):
+    pytest.importorskip("osmium")
+    from bevclassic.vector import read_vector_map
+
+    def osm(mark: str) -> str:
+        return ("<?xml version='1.0'?><osm version='0.6' generator='JOSM'>"
+                "<node id='1' visible='true' lat='49.0' lon='8.4' /><node id='2' visible='true' lat='49.0' lon='8.402' />"
+                "<node id='3' visible='true' lat='49.001' lon='8.4' /><node id='4' visible='true' lat='49.001' "
+                "lon='8.402' /><way id='10' visible='true'><nd ref='1' /><nd ref='2' /><tag k='highway' "
+                f"v='residential' /></way><way id='11' {mark}><nd ref='3' /><nd ref='4' />"
+                "<tag k='highway' v='residential' /></way></osm>")
+
+    p = tmp_path / "m.osm"
+    p.write_text(osm("visible='true'"))
+    assert [f.id for f in read_vector_map(p).features] == ["way 10", "way 11"]
+    for mark in ("action='delete' visible='true'", "visible='false'"):  # JOSM's unsent deletion, OSM history's
+        p.write_text(osm(mark))
+        vm = read_vector_map(p)
+        assert [f.id for f in vm.features] == ["way 10"], mark  # way 11 was drawn as a road
+        assert any("1 elements deleted in the editor" in n for n in vm.notes)

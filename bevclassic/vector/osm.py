@@ -64,6 +64,9 @@ and smaller streets are usually unmarked and get one only when tagged) gets a da
 Projection: :mod:`bevclassic.geodesy` (UTM of the map centre minus a whole-km offset);
 frame ``osm:utm35N-(385000,6671000)``.
 
+Deleted elements: what an editor deleted (``visible='false'``, and JOSM's ``action='delete'``
+of a deletion not yet uploaded, which a plain ``.osm`` still holds whole) is skipped and counted.
+
 Memory: pyosmium streams the file; node locations live in its C++ location index
 (``node_index``, default ``flex_mem``: sparse for extracts, dense for planet-size
 files; ``dense_file_array,PATH`` keeps them on disk), never as Python objects; Python
@@ -108,6 +111,29 @@ _NO_PAINT = ("unmarked", "no", "informal")
 _OFF_SURFACE_PARKING = ("underground", "multi-storey", "rooftop", "garage_boxes", "carports", "sheds")
 _DIVIDER = (0.12, (3.0, 6.0))
 _WIDTH_RE = re.compile(r"^\s*(\d+(?:[.,]\d+)?)\s*(m|meters?|metres?)?\s*$")
+_DELETE_TAG = re.compile(rb"<(node|way|relation)\s[^>]*?\baction\s*=\s*[\"']delete[\"'][^>]*>")
+_ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
+
+
+def _editor_deleted(path: Path, chunk: int = 1 << 22) -> dict[str, set[int]]:
+    """Ids of the elements an editor marked deleted in a plain ``.osm`` XML (JOSM saves a deletion not
+    yet uploaded as ``action='delete'``, the element still in the file with its nodes and tags; libosmium
+    does not read that attribute). Streams the file; compressed and ``.pbf`` files hold no such marks."""
+    out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
+    if not path.name.lower().endswith(".osm"):
+        return out
+    tail = b""
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk)
+            if not block:
+                return out
+            text = tail + block
+            for m in _DELETE_TAG.finditer(text):
+                i = _ID_ATTR.search(m.group(0))
+                if i:
+                    out[m.group(1).decode()].add(int(i.group(1)))
+            tail = text[-4096:]  # a tag cut by the block edge is found whole in the next pass
 
 
 def _note(notes: dict[str, int], what: str, n: int = 1) -> None:
@@ -212,12 +238,20 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     special: dict[int, tuple[tuple[str, ...], dict]] = {}   # node id -> (kinds, tags)
     wkb = osmium.geom.WKBFactory()
     keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
+    gone = _editor_deleted(path)
     try:
         fp = (osmium.FileProcessor(src).with_locations(node_index)
               .with_areas(osmium.filter.KeyFilter("amenity", "parking", "highway"))
               .with_filter(osmium.filter.KeyFilter(*keys)))
         for o in fp:
             tags = o.tags
+            kind = "node" if o.is_node() else "way" if o.is_way() else None
+            if kind is None and o.is_area():
+                kind = "way" if o.from_way() else "relation"
+            oid = o.orig_id() if o.is_area() else o.id
+            if o.deleted or (kind is not None and oid in gone[kind]):  # visible='false', JOSM's action='delete'
+                note("elements deleted in the editor (action=delete / visible=false)")
+                continue
             if o.is_node():
                 hw = tags.get("highway")
                 kinds = []
