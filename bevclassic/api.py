@@ -44,7 +44,7 @@ def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
     raise ValueError(f"{what}: expected an (H, W) uint8 bitmask or a (C, H, W) stack, got shape {arr.shape}")
 
 
-def as_query(query: BEVRaster | np.ndarray, *, resolution: float = 0.5, valid: np.ndarray | None = None,
+def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, valid: np.ndarray | None = None,
              classes: Sequence[str] = CLASSES) -> BEVRaster:
     """A :class:`BEVRaster` from a user's array (returned as is when it already is one).
 
@@ -54,14 +54,24 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float = 0.5, valid: n
         Ego-centred, forward-up; a stack holds values in [0, 1], a bitmask no bit above the
         classes (either is refused otherwise).
     resolution : float
-        Metres per pixel of ``query``.
+        Metres per pixel of ``query`` (default 0.5, the format's).
     valid : (H, W) bool array, optional
         Where the sensors observed the ground (default: everywhere).
+
+    A :class:`BEVRaster` carries its own resolution and validity: ``resolution`` or
+    ``valid`` given with one is refused (they were ignored without a word).
     """
     if isinstance(query, BEVRaster):
+        if resolution is not None and float(resolution) != query.resolution:
+            raise ValueError(f"query is a BEVRaster at {query.resolution:g} m/px; query_resolution={resolution!r} "
+                             "applies to an array (the raster's own frame is used)")
+        if valid is not None:
+            raise ValueError("query is a BEVRaster, which carries its own validity mask; query_valid applies to "
+                             "an array (build the BEVRaster with valid=...)")
         return query
     layers = _layers(query, classes, "query").astype(np.float32)
-    return BEVRaster(layers, tuple(classes), EgoFrame(layers.shape[1:], float(resolution)), valid)
+    res = 0.5 if resolution is None else float(resolution)
+    return BEVRaster(layers, tuple(classes), EgoFrame(layers.shape[1:], res), valid)
 
 
 def as_map(map_raster: MapRaster | np.ndarray, *, resolution: float | None = None,
@@ -79,6 +89,12 @@ def as_map(map_raster: MapRaster | np.ndarray, *, resolution: float | None = Non
         and ``(x_max - x_min) / resolution`` W.
     """
     if isinstance(map_raster, MapRaster):
+        given = [k for k, v, own in (("resolution", resolution, map_raster.resolution),
+                                     ("bounds", bounds, map_raster.bounds))
+                 if v is not None and tuple(np.atleast_1d(np.asarray(v, float))) != tuple(np.atleast_1d(own))]
+        if given:  # a MapRaster's frame is used: other bounds / resolution were ignored without a word
+            raise ValueError(f"map is a MapRaster (bounds {map_raster.bounds}, {map_raster.resolution:g} m/px); "
+                             f"{' and '.join(given)} apply to an array")
         return map_raster
     if resolution is None or bounds is None:
         raise ValueError("a map given as an array needs its resolution (m/px) and bounds "
@@ -89,7 +105,7 @@ def as_map(map_raster: MapRaster | np.ndarray, *, resolution: float | None = Non
 
 def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, *,
              resolution: float | None = None, bounds: Sequence[float] | None = None,
-             query_resolution: float = 0.5, query_valid: np.ndarray | None = None,
+             query_resolution: float | None = None, query_valid: np.ndarray | None = None,
              classes: Sequence[str] = CLASSES, window: Sequence[float] | None = None,
              grid_cells: int = 10, preset: str | Mapping = "fast", overrides: Mapping | None = None,
              localizer=None):
@@ -98,9 +114,11 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     Parameters
     ----------
     query : BEVRaster or array
-        See :func:`as_query`; ``query_resolution`` and ``query_valid`` apply to an array.
+        See :func:`as_query`; ``query_resolution`` (default 0.5) and ``query_valid`` apply to an
+        array (given with a BEVRaster they must agree with it).
     map_raster : MapRaster or array
-        See :func:`as_map`; ``resolution`` and ``bounds`` apply to an array.
+        See :func:`as_map`; ``resolution`` and ``bounds`` apply to an array (given with a
+        MapRaster they must agree with it).
     window : (x_min, y_min, x_max, y_max), optional
         The search region in world metres (default: the whole map), cut into
         ``grid_cells x grid_cells`` cells for the coarse stage.

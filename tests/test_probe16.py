@@ -325,3 +325,25 @@ def test_osm_skips_what_the_editor_deleted_and_says_so(tmp_path):
         vm = read_vector_map(p)
         assert [f.id for f in vm.features] == ["way 10"], mark  # way 11 was drawn as a road
         assert any("1 elements deleted in the editor" in n for n in vm.notes)
+
+
+# --- bc.localize: a resolution / bounds / mask given with a raster object is not ignored -------------
+def test_localize_refuses_a_resolution_bounds_or_mask_that_a_raster_object_would_ignore():
+    import bevclassic as bc
+
+    m = np.zeros((6, 400, 400), bool)
+    m[0, 190:210, :] = True
+    m[0, :, 100:115] = True
+    world = bc.MapRaster(m, bc.CLASSES, bc.MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
+    q = bc.render_query(world, bc.Pose2D(60.0, 100.0, 0.3))
+    # each was silently dropped: the raster's own frame / mask was used
+    with pytest.raises(ValueError, match="query is a BEVRaster at 0.5 m/px; query_resolution=0.25"):
+        bc.localize(q, world, query_resolution=0.25)
+    with pytest.raises(ValueError, match="carries its own validity mask"):
+        bc.localize(q, world, query_valid=np.zeros(q.shape, bool))
+    with pytest.raises(ValueError, match="map is a MapRaster .* bounds apply to an array"):
+        bc.localize(q, world, bounds=(100.0, 0.0, 300.0, 200.0))
+    # the same values as the rasters' own are no conflict; an array still defaults to 0.5 m/px
+    r = bc.localize(q, world, resolution=0.5, bounds=(0, 0, 200, 200), query_resolution=0.5, grid_cells=4)
+    assert r.ok and abs(r.pose.x - 60.0) < 2 and abs(r.pose.y - 100.0) < 2
+    assert bc.as_query(q.to_bitmask()).resolution == 0.5
