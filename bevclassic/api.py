@@ -107,7 +107,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
              resolution: float | None = None, bounds: Sequence[float] | None = None,
              query_resolution: float | None = None, query_valid: np.ndarray | None = None,
              classes: Sequence[str] = CLASSES, window: Sequence[float] | None = None,
-             grid_cells: int = 10, preset: str | Mapping = "fast", overrides: Mapping | None = None,
+             grid_cells: int = 10, preset: str | Mapping | None = None, overrides: Mapping | None = None,
              localizer=None):
     """Localize one BEV query on a map: the whole pipeline in one call.
 
@@ -124,8 +124,9 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         ``grid_cells x grid_cells`` cells for the coarse stage.
     preset, overrides :
         The localizer configuration (:func:`bevclassic.presets.resolve`: a preset name, a
-        JSON file or a mapping such as ``bc.preset("accurate")``), used when no
-        ``localizer`` is given.
+        JSON file or a mapping such as ``bc.preset("accurate")``; default: the ``fast``
+        preset), used when no ``localizer`` is given (with one, they are refused: its
+        configuration is the one used).
     localizer : Localizer, optional
         Reuse one across calls (its stages are built once).
 
@@ -144,6 +145,10 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     m = as_map(map_raster, resolution=resolution, bounds=bounds, classes=classes)
     if localizer is None:
         localizer = Localizer(resolve(preset, overrides)[1])
+    elif preset is not None or overrides is not None:  # they were ignored without a word
+        raise ValueError("localizer= is already configured (its config is used); preset= and overrides= apply "
+                         "when no localizer is given: build it as bc.Localizer(bc.presets.resolve(preset, "
+                         "overrides)[1])")
     elif not isinstance(localizer, Localizer):  # a preset name here was "'str' object has no attribute"
         raise TypeError(f"localizer must be a bc.Localizer, got {type(localizer).__name__} {localizer!r:.60}; "
                         "a preset by name is preset=...")

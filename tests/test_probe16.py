@@ -347,3 +347,18 @@ def test_localize_refuses_a_resolution_bounds_or_mask_that_a_raster_object_would
     r = bc.localize(q, world, resolution=0.5, bounds=(0, 0, 200, 200), query_resolution=0.5, grid_cells=4)
     assert r.ok and abs(r.pose.x - 60.0) < 2 and abs(r.pose.y - 100.0) < 2
     assert bc.as_query(q.to_bitmask()).resolution == 0.5
+
+
+def test_localize_refuses_preset_or_overrides_beside_a_localizer_they_would_not_change():
+    import bevclassic as bc
+
+    m = np.zeros((6, 400, 400), bool)
+    m[0, 190:210, :] = True
+    m[0, :, 100:115] = True
+    world = bc.MapRaster(m, bc.CLASSES, bc.MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
+    q = bc.render_query(world, bc.Pose2D(60.0, 100.0, 0.3))
+    loc = bc.Localizer()
+    for kw in ({"overrides": {"top_k": 3}}, {"preset": "accurate"}):  # both were dropped: loc's config ran
+        with pytest.raises(ValueError, match="localizer= is already configured"):
+            bc.localize(q, world, localizer=loc, grid_cells=4, **kw)
+    assert bc.localize(q, world, localizer=loc, grid_cells=4).ok
