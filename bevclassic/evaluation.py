@@ -48,7 +48,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text, listing
+from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, listing
 from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
@@ -403,7 +403,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     limit = None if limit is None else int(limit)
     workers = int(workers)
     check_limits()  # a bad limit in the environment: one error here, not every sample's
-    out = Path(out)
+    out = check_out_dir(out, option="out")  # a file there was "[Errno 17] File exists" (as the CLI's --out check)
     ds = Dataset(dataset_dir, allow_outside=allow_outside_paths)
     samples = ds.samples[:limit] if limit is not None else list(ds.samples)
     from .registry import query_resolutions

@@ -362,3 +362,15 @@ def test_localize_refuses_preset_or_overrides_beside_a_localizer_they_would_not_
         with pytest.raises(ValueError, match="localizer= is already configured"):
             bc.localize(q, world, localizer=loc, grid_cells=4, **kw)
     assert bc.localize(q, world, localizer=loc, grid_cells=4).ok
+
+
+def test_evaluate_into_a_file_is_named_as_such_before_any_work(tmp_path):
+    import bevclassic as bc
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=34, samples=1, town_size_m=800.0)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    with pytest.raises(InputError, match="notes.txt: out must be a folder, but this is a file"):
+        bc.evaluate(tmp_path / "d", notes, plots=False)  # was FileExistsError "[Errno 17] File exists"
+    assert notes.read_text() == "mine"
