@@ -264,7 +264,7 @@ def _is_run_folder(out: Path) -> bool:
         cfg = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
         if isinstance(cfg, dict) and "localizer" in cfg and "dataset" in cfg:
             return True
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # a config.json nested 100000 deep was a traceback here
         pass
     return (out / PREDICTIONS_FILE).is_file()
 

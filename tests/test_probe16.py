@@ -374,3 +374,17 @@ def test_evaluate_into_a_file_is_named_as_such_before_any_work(tmp_path):
     with pytest.raises(InputError, match="notes.txt: out must be a folder, but this is a file"):
         bc.evaluate(tmp_path / "d", notes, plots=False)  # was FileExistsError "[Errno 17] File exists"
     assert notes.read_text() == "mine"
+
+
+# --- JSON a user hands over, too deep or with an integer past float range: one line, no traceback ------
+def test_eval_into_a_folder_whose_config_json_is_nested_too_deeply_is_refused_in_one_line(tmp_path, capsys):
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=35, samples=1, town_size_m=800.0)
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "config.json").write_text("[" * 100_000 + "]" * 100_000)  # was a RecursionError traceback
+    assert main(["eval", str(tmp_path / "d"), "--out", str(run), "-q", "--no-plots"]) == 1
+    assert "is not a bevclassic run folder" in capsys.readouterr().err
+    assert sorted(p.name for p in run.iterdir()) == ["config.json"]
