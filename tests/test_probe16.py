@@ -388,3 +388,24 @@ def test_eval_into_a_folder_whose_config_json_is_nested_too_deeply_is_refused_in
     assert main(["eval", str(tmp_path / "d"), "--out", str(run), "-q", "--no-plots"]) == 1
     assert "is not a bevclassic run folder" in capsys.readouterr().err
     assert sorted(p.name for p in run.iterdir()) == ["config.json"]
+
+
+def test_bev_T_with_an_integer_past_float_range_and_av2_sweep_poses_too_deep_are_named(tmp_path, capsys):
+    from bevclassic.builders.av2 import read_av2_poses
+    from bevclassic.cli import main
+
+    pts = np.random.default_rng(0).uniform(-20, 20, (3000, 4)).astype("<f4")
+    pts[:, 2] = -1.8
+    pts.tofile(tmp_path / "c.bin")
+    big = "1" + "0" * 400
+    T = f"[[{big},0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"  # was "OverflowError: int too large to convert to float"
+    assert main(["bev", str(tmp_path / "c.bin"), "--out", str(tmp_path / "b"), "--T", T]) == 1
+    assert "key 'sensors.T_ego_lidar': must be a finite 4x4 matrix" in capsys.readouterr().err
+    log = tmp_path / "log"
+    (log / "derived").mkdir(parents=True)
+    (log / "derived" / "sweep_poses.json").write_text("[" * 100_000 + "]" * 100_000)  # a RecursionError traceback
+    with pytest.raises(InputError, match="sweep_poses.json: JSON nested too deeply"):
+        read_av2_poses(log)
+    (log / "derived" / "sweep_poses.json").write_text('{"sweeps": [1]}')  # an AttributeError traceback
+    with pytest.raises(InputError, match="cannot read sweep poses"):
+        read_av2_poses(log)

@@ -26,6 +26,7 @@ from typing import Callable
 
 import numpy as np
 
+from .._io import load_json
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
 from ..geometry import QUERY_M, EgoFrame, Pose2D
@@ -63,11 +64,11 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
                 out[int(ts)] = m
             return out
     if derived.is_file():
+        d = load_json(derived, what="sweep poses")  # malformed, too deep, non-UTF-8: named
         try:
-            d = json.loads(derived.read_text())
             return {int(ts): np.asarray(v["city_SE3_egovehicle"], float) for ts, v in d["sweeps"].items()}
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-            raise InputError(f"cannot read sweep poses ({e})", file=derived) from None
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise InputError(f"cannot read sweep poses ({type(e).__name__}: {e})", file=derived) from None
     raise InputError("no ego poses: need city_SE3_egovehicle.feather (with pyarrow) or "
                      "derived/sweep_poses.json", file=feather)
 

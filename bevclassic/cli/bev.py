@@ -126,10 +126,14 @@ def _load_input(args):
     if args.format:
         sensors["lidar_format"] = args.format
     if args.T:
-        try:
-            sensors["T_ego_lidar"] = json.loads(args.T)
+        from .._io import json_loads
+
+        try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
+            sensors["T_ego_lidar"] = json_loads(args.T)
         except json.JSONDecodeError as e:
             raise InputError(f"--T is not valid JSON: {e}", key="--T") from None
+        except RecursionError:
+            raise InputError("--T is nested too deeply", key="--T") from None
     stem = src.name.split(".")[0]
     return SensorInput(sensors, {}, src.parent), stem
 
