@@ -409,3 +409,26 @@ def test_bev_T_with_an_integer_past_float_range_and_av2_sweep_poses_too_deep_are
     (log / "derived" / "sweep_poses.json").write_text('{"sweeps": [1]}')  # an AttributeError traceback
     with pytest.raises(InputError, match="cannot read sweep poses"):
         read_av2_poses(log)
+
+
+# --- a ring column that is no laser index is dropped, not cast to int16 with a printed warning -------
+def test_a_ring_of_nan_or_past_int16_is_dropped_not_cast_with_a_printed_warning(tmp_path, capfd):
+    import warnings
+
+    from bevclassic.lidar.io import read_point_cloud
+
+    rng = np.random.default_rng(0)
+    n = 3000
+    xyz = np.c_[rng.uniform(-30, 30, (n, 2)), np.full(n, -1.8)]
+    np.savez(tmp_path / "nan.npz", xyz=xyz, intensity=np.ones(n), ring=np.where(np.arange(n) % 2, np.nan, 3.0))
+    np.savez(tmp_path / "big.npz", xyz=xyz, intensity=np.ones(n), ring=np.full(n, 10 ** 6))
+    np.savez(tmp_path / "ok.npz", xyz=xyz, intensity=np.ones(n), laser_number=np.arange(n) % 32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "RuntimeWarning: invalid value encountered in cast" was printed
+        assert read_point_cloud(tmp_path / "nan.npz").ring is None  # NaN was read as laser 0
+        assert read_point_cloud(tmp_path / "big.npz").ring is None  # 10**6 wrapped round to 16960
+        ok = read_point_cloud(tmp_path / "ok.npz")
+    assert ok.ring.dtype == np.int16 and list(ok.ring[:4]) == [0, 1, 2, 3]
+    np.save(tmp_path / "five.npy", np.c_[xyz, np.ones(n), np.arange(n) % 32])  # an .npy's 5th column: as before
+    assert list(read_point_cloud(tmp_path / "five.npy").ring[:3]) == [0, 1, 2]
+    assert capfd.readouterr().err == ""

@@ -278,9 +278,17 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
         raise InputError(f"{int(far.sum())} of {int(finite.sum())} points lie more than {_MAX_COORD_M:g} m from the "
                          f"sensor (e.g. {xyz[finite][far][0].round(1).tolist()}): millimetres, or a map / world "
                          f"frame? A sweep is read in metres in its sensor (or ego) frame", file=path)
+    if ring is not None:
+        ring = np.asarray(ring).reshape(-1)[finite]
+        # a laser index is whole numbers an int16 holds (PointCloud keeps int16): a column of NaN, of
+        # timestamps or of 10**6 is none, and is dropped (an .npz ring with NaN was read as laser 0, with a
+        # numpy "invalid value encountered in cast" warning printed; 10**6 wrapped round to 16960)
+        whole = ring.dtype.kind in "biu" or (np.all(np.isfinite(ring)) and np.all(ring == np.round(ring)))
+        lim = np.iinfo(np.int16)
+        if ring.dtype.kind not in "biuf" or not whole or ring.min() < lim.min or ring.max() > lim.max:
+            ring = None
     return PointCloud(xyz[finite].astype(np.float32),
-                      None if inten is None else inten[finite].astype(np.float32),
-                      None if ring is None else np.asarray(ring).reshape(-1)[finite], n_drop)
+                      None if inten is None else inten[finite].astype(np.float32), ring, n_drop)
 
 
 def _columns(arr: np.ndarray, path) -> tuple:
@@ -288,11 +296,7 @@ def _columns(arr: np.ndarray, path) -> tuple:
         raise InputError(f"expected an (N, >=3) array of x, y, z[, intensity[, ring]], got shape "
                          f"{arr.shape}", file=path)
     inten = arr[:, 3] if arr.shape[1] >= 4 else None
-    ring = arr[:, 4] if arr.shape[1] >= 5 else None
-    if ring is not None and np.all(np.isfinite(ring)):
-        ring = ring.astype(np.int64)
-    else:
-        ring = None
+    ring = arr[:, 4] if arr.shape[1] >= 5 else None  # kept by _clean only when it is a laser index
     return arr[:, :3], inten, ring
 
 
