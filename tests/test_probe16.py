@@ -432,3 +432,13 @@ def test_a_ring_of_nan_or_past_int16_is_dropped_not_cast_with_a_printed_warning(
     np.save(tmp_path / "five.npy", np.c_[xyz, np.ones(n), np.arange(n) % 32])  # an .npy's 5th column: as before
     assert list(read_point_cloud(tmp_path / "five.npy").ring[:3]) == [0, 1, 2]
     assert capfd.readouterr().err == ""
+
+
+def test_an_npy_of_points_as_columns_says_transpose_it(tmp_path):
+    from bevclassic.lidar.io import read_point_cloud
+
+    xyz = np.random.default_rng(0).uniform(-30, 30, (3000, 3))
+    np.save(tmp_path / "t.npy", xyz.T.copy())  # (3, 3000): read as 3 points of 3000 columns
+    with pytest.raises(InputError, match=r"t.npy: array of shape \(3, 3000\) holds the points as columns.*"
+                                         r"transpose it"):
+        read_point_cloud(tmp_path / "t.npy")  # was "only 3 of 3 points are finite ...; at least 50 are needed"

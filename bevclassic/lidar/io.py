@@ -295,6 +295,9 @@ def _columns(arr: np.ndarray, path) -> tuple:
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise InputError(f"expected an (N, >=3) array of x, y, z[, intensity[, ring]], got shape "
                          f"{arr.shape}", file=path)
+    if arr.shape[0] <= 5 < arr.shape[1]:  # (3, 3000) said "only 3 of 3 points are finite ... 50 are needed"
+        raise InputError(f"array of shape {arr.shape} holds the points as columns; an (N, >=3) array holds one "
+                         f"point per row (x, y, z[, intensity[, ring]]): transpose it", file=path)
     inten = arr[:, 3] if arr.shape[1] >= 4 else None
     ring = arr[:, 4] if arr.shape[1] >= 5 else None  # kept by _clean only when it is a laser index
     return arr[:, :3], inten, ring
