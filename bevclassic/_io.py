@@ -277,9 +277,25 @@ class FolderLock:
     def __init__(self, folder: str | Path, *, name: str = LOCK_FILE):
         import fcntl
 
+        import stat
+
         self.path = Path(folder) / name
         self.took_over: dict | None = None
-        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        # never through a link, never a FIFO: the lock file is written and emptied, so a run.lock linked to
+        # a user's file (cp -rs of a run folder) emptied that file, and one linked to /nowhere created it
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+        try:
+            self._fd: int | None = os.open(self.path, flags, 0o644)
+        except OSError as e:
+            if self.path.is_symlink():
+                raise InputError(f"is a symbolic link (to {os.readlink(self.path)}); a run folder's lock is a "
+                                 f"plain file: remove the link", file=self.path) from None
+            raise
+        if not stat.S_ISREG(os.fstat(self._fd).st_mode):
+            os.close(self._fd)
+            self._fd = None
+            raise InputError("is not a regular file (a FIFO or a device); a run folder's lock is a plain file: "
+                             "remove it", file=self.path)
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

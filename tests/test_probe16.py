@@ -442,3 +442,28 @@ def test_an_npy_of_points_as_columns_says_transpose_it(tmp_path):
     with pytest.raises(InputError, match=r"t.npy: array of shape \(3, 3000\) holds the points as columns.*"
                                          r"transpose it"):
         read_point_cloud(tmp_path / "t.npy")  # was "only 3 of 3 points are finite ...; at least 50 are needed"
+
+
+# --- a run folder's run.lock that is a link is refused: it emptied the file it pointed to ------------
+def test_a_run_lock_that_is_a_symlink_is_refused_and_its_target_kept(tmp_path):
+    from bevclassic._io import FolderLock
+
+    precious = tmp_path / "notes.txt"
+    precious.write_text("my notes")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.lock").symlink_to(precious)  # e.g. a run folder copied with cp -rs
+    with pytest.raises(InputError, match="run.lock: is a symbolic link .* remove the link"):
+        FolderLock(run)
+    assert precious.read_text() == "my notes"  # the lock wrote its holder there, and emptied it on release
+    (run / "run.lock").unlink()
+    (run / "run.lock").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(InputError, match="is a symbolic link"):
+        FolderLock(run)
+    assert not (tmp_path / "nowhere").exists()  # was created through the link
+    (run / "run.lock").unlink()
+    import os
+
+    with FolderLock(run):  # a plain lock file as before: the holder written, emptied on release
+        assert json.loads((run / "run.lock").read_text())["pid"] == os.getpid()
+    assert (run / "run.lock").read_text() == ""
