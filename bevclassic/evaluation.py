@@ -280,6 +280,10 @@ def check_run_folder(out: str | Path) -> None:
         raise InputError(f"folder is not empty and is not a bevclassic run folder (no {CONFIG_FILE} of a "
                          f"run, no {PREDICTIONS_FILE}; it holds {listing(entries)}); use a new or empty folder",
                          file=out)
+    pred = out / PREDICTIONS_FILE
+    if pred.is_symlink():  # appended to (and its torn tail cut) in place: through a link, another run's file
+        raise InputError(f"is a symbolic link (to {os.readlink(pred)}); eval appends to its run's predictions "
+                         f"in place, so it would write into that file: copy it here instead", file=pred)
 
 
 def _check_config(out: Path, record: dict) -> list[str]:

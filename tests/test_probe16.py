@@ -467,3 +467,19 @@ def test_a_run_lock_that_is_a_symlink_is_refused_and_its_target_kept(tmp_path):
     with FolderLock(run):  # a plain lock file as before: the holder written, emptied on release
         assert json.loads((run / "run.lock").read_text())["pid"] == os.getpid()
     assert (run / "run.lock").read_text() == ""
+
+
+def test_eval_refuses_a_predictions_file_that_is_a_link_and_leaves_its_target_alone(tmp_path, capsys):
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=36, samples=2, town_size_m=800.0)
+    assert main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "a"), "--limit", "1", "-q", "--no-plots"]) == 0
+    b = tmp_path / "b"
+    b.mkdir()
+    (b / "predictions.jsonl").symlink_to(tmp_path / "a" / "predictions.jsonl")  # "resume a copy" of run a
+    before = (tmp_path / "a" / "predictions.jsonl").read_bytes()
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path / "d"), "--out", str(b), "-q", "--no-plots"]) == 1
+    assert "predictions.jsonl: is a symbolic link" in capsys.readouterr().err
+    assert (tmp_path / "a" / "predictions.jsonl").read_bytes() == before  # run a got b's second sample appended
