@@ -483,3 +483,30 @@ def test_eval_refuses_a_predictions_file_that_is_a_link_and_leaves_its_target_al
     assert main(["eval", str(tmp_path / "d"), "--out", str(b), "-q", "--no-plots"]) == 1
     assert "predictions.jsonl: is a symbolic link" in capsys.readouterr().err
     assert (tmp_path / "a" / "predictions.jsonl").read_bytes() == before  # run a got b's second sample appended
+
+
+# --- a camera JPEG with an EXIF orientation is refused: OpenCV turned it, K describes one grid only ---
+def test_a_camera_image_with_an_exif_orientation_is_refused_not_turned_silently(tmp_path):
+    PIL = pytest.importorskip("PIL.Image")
+    from bevclassic.camera.rig import read_image
+
+    a = np.zeros((100, 200, 3), np.uint8)
+    for o, shape in ((1, (100, 200, 3)), (6, None), (3, None)):
+        im = PIL.fromarray(a)
+        exif = im.getexif()
+        exif[0x0112] = o
+        im.save(tmp_path / f"o{o}.jpg", exif=exif.tobytes())
+        if shape:
+            assert read_image(tmp_path / f"o{o}.jpg").shape == shape
+        else:  # 6 was read as 200 x 100 (turned) against a K of the 200 x 100 stored grid, without a word
+            with pytest.raises(InputError, match=f"carries EXIF orientation {o}"):
+                read_image(tmp_path / f"o{o}.jpg")
+    PIL.fromarray(a).save(tmp_path / "plain.jpg")
+    assert read_image(tmp_path / "plain.jpg").shape == (100, 200, 3)
+    # a big-endian (Motorola) EXIF block, as many cameras write it
+    from bevclassic.camera.rig import _exif_orientation
+
+    tiff = b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01" + b"\x01\x12\x00\x03\x00\x00\x00\x01\x00\x08\x00\x00"
+    app1 = b"Exif\x00\x00" + tiff + b"\x00\x00\x00\x00"
+    head = b"\xff\xd8\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + b"\xff\xc0\x00\x11"
+    assert _exif_orientation(head) == 8

@@ -146,6 +146,33 @@ def _image_size(path: Path) -> tuple[int, int] | None:
     return None
 
 
+#: EXIF orientation values (tag 0x0112) -> what a viewer does to the stored pixels
+_ORIENTATION = {2: "mirror", 3: "turn 180 degrees", 4: "mirror upside down", 5: "mirror and turn 90 degrees",
+                6: "turn 90 degrees clockwise", 7: "mirror and turn 270 degrees", 8: "turn 90 degrees anticlockwise"}
+
+
+def _exif_orientation(head: bytes) -> int | None:
+    """The EXIF orientation (0x0112) of a JPEG from its first bytes (APP1 sits before the frame), or None."""
+    i = 2
+    while i + 4 <= len(head) and head[i] == 0xFF:
+        marker, size = head[i + 1], int.from_bytes(head[i + 2:i + 4], "big")
+        if marker == 0xE1 and head[i + 4:i + 10] == b"Exif\0\0":
+            t = head[i + 10:i + 2 + size]  # the TIFF block: byte order, magic, offset of IFD0
+            order = {b"II": "little", b"MM": "big"}.get(t[:2])
+            if order is None or len(t) < 8:
+                return None
+            ifd = int.from_bytes(t[4:8], order)
+            n = int.from_bytes(t[ifd:ifd + 2], order) if ifd + 2 <= len(t) else 0
+            for e in range(ifd + 2, min(ifd + 2 + 12 * n, len(t) - 11), 12):
+                if int.from_bytes(t[e:e + 2], order) == 0x0112:
+                    return int.from_bytes(t[e + 8:e + 10], order)
+            return None
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # the frame: no APP1 after it
+            return None
+        i += 2 + size
+    return None
+
+
 def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None,
                line: int | None = None) -> np.ndarray:
     """Read a colour image as (H, W, 3) uint8 RGB; errors name the referencing file/key. A PNG or
@@ -162,6 +189,16 @@ def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None
     size = _image_size(path)
     if size is not None:  # BGR decode and the RGB copy: 6 bytes a pixel
         check_raster_size((size[1], size[0]), 3, 2.0, what=f"camera image {path.name}", **where)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    orientation = _exif_orientation(head) if head[:2] == b"\xff\xd8" else None
+    if orientation in _ORIENTATION:
+        # OpenCV turns the pixels as the tag says (a 1600 x 900 image read as 900 x 1600), while K and T_ego_cam
+        # describe one pixel grid: which one is the user's to say, not ours to guess
+        raise InputError(f"camera image {path.name} carries EXIF orientation {orientation} "
+                         f"({_ORIENTATION[orientation]} when shown); K and T_ego_cam describe one pixel grid: if it is the stored one, remove the "
+                         f"tag (exiftool -Orientation= FILE), if it is the shown one, turn the pixels and remove the "
+                         f"tag (PIL ImageOps.exif_transpose)", **where)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"cannot decode image {path}", **where)
