@@ -510,3 +510,22 @@ def test_a_camera_image_with_an_exif_orientation_is_refused_not_turned_silently(
     app1 = b"Exif\x00\x00" + tiff + b"\x00\x00\x00\x00"
     head = b"\xff\xd8\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + b"\xff\xc0\x00\x11"
     assert _exif_orientation(head) == 8
+
+
+def test_a_camera_whose_principal_point_lies_outside_its_image_is_refused(tmp_path):
+    import cv2
+
+    from bevclassic.camera.rig import cameras_from_sensors
+
+    K = [[1266.0, 0.0, 816.0], [0.0, 1266.0, 491.0], [0.0, 0.0, 1.0]]  # nuScenes CAM_FRONT, 1600 x 900
+    T = [[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]]
+    cv2.imwrite(str(tmp_path / "half.jpg"), np.zeros((450, 800, 3), np.uint8))  # the image halved, K kept
+    cv2.imwrite(str(tmp_path / "full.jpg"), np.zeros((900, 1600, 3), np.uint8))
+    sensors = {"cameras": [{"name": "CAM_FRONT", "image": "half.jpg", "K": K, "T_ego_cam": T}]}
+    with pytest.raises(InputError) as e:  # was projected with cx 816 beyond the 800 px edge, without a word
+        cameras_from_sensors(sensors, tmp_path, file_for_errors=tmp_path / "samples.jsonl", line=3)
+    assert "samples.jsonl:3, key 'sensors.cameras[0]'" in str(e.value)
+    assert "principal point (816, 491) lies outside the 800 x 450 image" in str(e.value)
+    sensors["cameras"][0]["image"] = "full.jpg"
+    (cam, img), = cameras_from_sensors(sensors, tmp_path)
+    assert cam.size == (1600, 900) and img.shape == (900, 1600, 3)

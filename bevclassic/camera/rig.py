@@ -61,6 +61,10 @@ class Camera:
         w, h = (int(v) for v in self.size)
         if w <= 0 or h <= 0:
             raise ValueError(f"camera {self.name}: image size must be positive, got {self.size}")
+        cx, cy = float(K[0, 2]), float(K[1, 2])
+        if not (0 < cx < w and 0 < cy < h):  # nuScenes' K (cx 816) with its image halved to 800 x 450 projected
+            raise ValueError(f"camera {self.name}: K's principal point ({cx:g}, {cy:g}) lies outside the {w} x {h} "
+                             f"image: a K of another image size (a resized or cropped image)?")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "T_ego_cam", T)
         object.__setattr__(self, "size", (w, h))
