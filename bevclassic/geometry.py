@@ -36,6 +36,11 @@ __all__ = [
 CV_FROM_CONTINUOUS = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
 
 
+#: the farthest a sensor sits from the ego origin, m (a vehicle is < 20 m long): a larger sensor -> ego
+#: translation is in another unit or is a world pose
+MAX_SENSOR_OFFSET_M = 50.0
+
+
 def rigid_transform_problem(T) -> str | None:
     """Why ``T`` is not a 4x4 rigid transform (rotation and translation, last row [0, 0, 0, 1]), or
     None. A matrix written transposed (column-major) keeps a rotation in its 3x3 block but carries
@@ -49,6 +54,11 @@ def rigid_transform_problem(T) -> str | None:
     R = T[:3, :3]
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
         return "its 3x3 block is not a rotation (orthonormal, determinant +1): sensor -> ego is a rigid transform"
+    d = float(np.linalg.norm(T[:3, 3]))
+    if d > MAX_SENSOR_OFFSET_M:  # a mounting in millimetres ([900, 0, 1800]) put the camera 2 km up, silently
+        return (f"places the sensor {d:g} m from the ego origin (translation {[round(float(v), 3) for v in T[:3, 3]]}),"
+                f" more than {MAX_SENSOR_OFFSET_M:g} m: millimetres, or a map / world pose? A sensor -> ego "
+                f"transform holds the mounting in metres")
     return None
 
 

@@ -529,3 +529,24 @@ def test_a_camera_whose_principal_point_lies_outside_its_image_is_refused(tmp_pa
     sensors["cameras"][0]["image"] = "full.jpg"
     (cam, img), = cameras_from_sensors(sensors, tmp_path)
     assert cam.size == (1600, 900) and img.shape == (900, 1600, 3)
+
+
+# --- a sensor -> ego transform in millimetres is named, not applied ----------------------------------
+def test_a_sensor_mounting_in_millimetres_is_refused_naming_line_and_key(tmp_path):
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.lidar.io import read_point_cloud
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=37, samples=1, town_size_m=800.0, sensors=("lidar",))
+    line = json.loads((d / "samples.jsonl").read_text())
+    mm = [[1, 0, 0, 900.0], [0, 1, 0, 0], [0, 0, 1, 1800.0], [0, 0, 0, 1]]  # the format's example, in mm
+    line["sensors"]["T_ego_lidar"] = mm
+    (d / "samples.jsonl").write_text(json.dumps(line) + "\n")
+    _, errors, _ = validate_dataset(d)  # was valid: the sweep moved 2 km up, the BEV empty
+    assert len(errors) == 1 and "samples.jsonl:1, key 'sensors.T_ego_lidar'" in errors[0]
+    assert "places the sensor 2012.46 m from the ego origin" in errors[0] and "millimetres" in errors[0]
+    with pytest.raises(InputError, match="more than 50 m"):
+        read_point_cloud(d / line["sensors"]["lidar"], line["sensors"]["lidar_format"], T=np.array(mm))
+    metres = np.array(mm) / np.array([[1, 1, 1, 1000], [1, 1, 1, 1000], [1, 1, 1, 1000], [1, 1, 1, 1]])
+    assert len(read_point_cloud(d / line["sensors"]["lidar"], line["sensors"]["lidar_format"], T=metres)) > 0
