@@ -129,7 +129,7 @@ def _editor_deleted(path: Path, chunk: int = 1 << 22) -> dict[str, set[int]]:
             if not block:
                 return out
             text = tail + block
-            for m in _DELETE_TAG.finditer(text):
+            for m in (_DELETE_TAG.finditer(text) if b"delete" in text else ()):  # the test alone: ~10x faster
                 i = _ID_ATTR.search(m.group(0))
                 if i:
                     out[m.group(1).decode()].add(int(i.group(1)))
