@@ -93,7 +93,9 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
                          f"{lc['workers']} worker(s) (shared machine: wall times are noisy)")
     if metrics.get("failures"):
         lines += ["", "## Not localized (ok: false)", "", "| reason | samples |", "|---|---|"]
-        lines += [f"| {k} | {v} |" for k, v in sorted(metrics["failures"].items())]
+        # a reason is free text (another tool's predictions.jsonl): a '|' or a newline in it broke the table
+        lines += [f"| {' '.join(str(k).split()).replace('|', chr(92) + '|')} | {v} |"
+                  for k, v in sorted(metrics["failures"].items())]
     if pictures:
         lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in pictures]
     return "\n".join(lines) + "\n"

@@ -550,3 +550,17 @@ def test_a_sensor_mounting_in_millimetres_is_refused_naming_line_and_key(tmp_pat
         read_point_cloud(d / line["sensors"]["lidar"], line["sensors"]["lidar_format"], T=np.array(mm))
     metres = np.array(mm) / np.array([[1, 1, 1, 1000], [1, 1, 1, 1000], [1, 1, 1, 1000], [1, 1, 1, 1]])
     assert len(read_point_cloud(d / line["sensors"]["lidar"], line["sensors"]["lidar_format"], T=metres)) > 0
+
+
+def test_a_failure_reason_with_a_bar_or_a_newline_keeps_the_report_table_whole(tmp_path):
+    import bevclassic as bc
+    from bevclassic.report import render_report
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=38, samples=1, town_size_m=800.0)
+    run = bc.evaluate(tmp_path / "d", tmp_path / "r", plots=False)
+    cfg = json.loads((tmp_path / "r" / "config.json").read_text())["localizer"]
+    m = dict(run.metrics, failures={"no match | low\nscore": 2})  # another tool's free-text reason
+    text = render_report(m, config=cfg, label="x", dataset="d")
+    table = text[text.index("| reason | samples |"):].split("\n\n")[0].splitlines()
+    assert table[2] == "| no match \\| low score | 2 |" and len(table) == 3  # was split over two rows
