@@ -779,6 +779,11 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                     if not ds.resolve(rel, key=key, line=s.line).is_file():
                         raise DatasetError(f"sensor file not found: {ds.root / rel}", file=samples_path,
                                            line=s.line, key=key)
+                if s.sensors.get("cameras"):  # from the image headers: K against the size, an EXIF turn
+                    from .camera.rig import cameras_from_sensors
+
+                    cameras_from_sensors(s.sensors, ds.root, file_for_errors=samples_path, line=s.line,
+                                         load_images=False)
         except (DatasetError, InputError) as e:
             errors.append(str(e))
     for m, (e, n) in bad_maps.items():

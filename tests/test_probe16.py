@@ -525,7 +525,7 @@ def test_a_camera_whose_principal_point_lies_outside_its_image_is_refused(tmp_pa
     with pytest.raises(InputError) as e:  # was projected with cx 816 beyond the 800 px edge, without a word
         cameras_from_sensors(sensors, tmp_path, file_for_errors=tmp_path / "samples.jsonl", line=3)
     assert "samples.jsonl:3, key 'sensors.cameras[0]'" in str(e.value)
-    assert "principal point (816, 491) lies outside the 800 x 450 image" in str(e.value)
+    assert "principal point (816, 491) lies outside the middle of the 800 x 450 image" in str(e.value)
     sensors["cameras"][0]["image"] = "full.jpg"
     (cam, img), = cameras_from_sensors(sensors, tmp_path)
     assert cam.size == (1600, 900) and img.shape == (900, 1600, 3)
@@ -564,3 +564,21 @@ def test_a_failure_reason_with_a_bar_or_a_newline_keeps_the_report_table_whole(t
     text = render_report(m, config=cfg, label="x", dataset="d")
     table = text[text.index("| reason | samples |"):].split("\n\n")[0].splitlines()
     assert table[2] == "| no match \\| low score | 2 |" and len(table) == 3  # was split over two rows
+
+
+def test_validate_reads_camera_image_headers_for_what_eval_would_refuse(tmp_path):
+    import cv2
+
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=39, samples=1, town_size_m=800.0, sensors=("camera",))
+    assert validate_dataset(d)[1] == []
+    line = json.loads((d / "samples.jsonl").read_text())
+    img = d / line["sensors"]["cameras"][0]["image"]
+    full = cv2.imread(str(img))
+    cv2.imwrite(str(img), cv2.resize(full, (full.shape[1] // 2, full.shape[0] // 2)))  # halved, K kept
+    _, errors, _ = validate_dataset(d)  # was valid; eval then failed the sample
+    assert len(errors) == 1 and "samples.jsonl:1, key 'sensors.cameras[0]'" in errors[0]
+    assert "principal point" in errors[0] and "lies outside" in errors[0]

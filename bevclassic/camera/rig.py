@@ -62,9 +62,12 @@ class Camera:
         if w <= 0 or h <= 0:
             raise ValueError(f"camera {self.name}: image size must be positive, got {self.size}")
         cx, cy = float(K[0, 2]), float(K[1, 2])
-        if not (0 < cx < w and 0 < cy < h):  # nuScenes' K (cx 816) with its image halved to 800 x 450 projected
-            raise ValueError(f"camera {self.name}: K's principal point ({cx:g}, {cy:g}) lies outside the {w} x {h} "
-                             f"image: a K of another image size (a resized or cropped image)?")
+        # a principal point sits near the image centre (nuScenes 0.51 / 0.55 of the width / height, KITTI 0.49 /
+        # 0.49): one outside the middle half is a K of another image size (nuScenes' K, cx 816, with its image
+        # halved to 800 x 450 was projected without a word; a halved synthetic camera put cx at 0.998 W)
+        if not (0.25 * w < cx < 0.75 * w and 0.25 * h < cy < 0.75 * h):
+            raise ValueError(f"camera {self.name}: K's principal point ({cx:g}, {cy:g}) lies outside the middle of "
+                             f"the {w} x {h} image: a K of another image size (a resized or cropped image)?")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "T_ego_cam", T)
         object.__setattr__(self, "size", (w, h))
@@ -177,17 +180,11 @@ def _exif_orientation(head: bytes) -> int | None:
     return None
 
 
-def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None,
-               line: int | None = None) -> np.ndarray:
-    """Read a colour image as (H, W, 3) uint8 RGB; errors name the referencing file/key. A PNG or
-    JPEG is checked against the raster limit from its header first (a 30000 x 30000 JPEG of 1 MB
-    decoded to 2.7 GB, then copied to RGB)."""
-    import cv2
-
+def _checked_header(path: Path, where: dict) -> tuple[int, int] | None:
+    """(width, height) of a camera image from its header (None when not a PNG / JPEG), after the checks
+    that need no decoding: the file exists, the raster limit, no EXIF orientation."""
     from ..raster import check_raster_size
 
-    path = Path(path)
-    where = dict(file=file_for_errors or path, line=line, key=key)
     if not path.is_file():
         raise InputError(f"image file not found: {path}", **where)
     size = _image_size(path)
@@ -200,9 +197,22 @@ def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None
         # OpenCV turns the pixels as the tag says (a 1600 x 900 image read as 900 x 1600), while K and T_ego_cam
         # describe one pixel grid: which one is the user's to say, not ours to guess
         raise InputError(f"camera image {path.name} carries EXIF orientation {orientation} "
-                         f"({_ORIENTATION[orientation]} when shown); K and T_ego_cam describe one pixel grid: if it is the stored one, remove the "
-                         f"tag (exiftool -Orientation= FILE), if it is the shown one, turn the pixels and remove the "
-                         f"tag (PIL ImageOps.exif_transpose)", **where)
+                         f"({_ORIENTATION[orientation]} when shown); K and T_ego_cam describe one pixel grid: "
+                         f"if it is the stored one, remove the tag (exiftool -Orientation= FILE), if it is the "
+                         f"shown one, turn the pixels and remove the tag (PIL ImageOps.exif_transpose)", **where)
+    return size
+
+
+def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None,
+               line: int | None = None) -> np.ndarray:
+    """Read a colour image as (H, W, 3) uint8 RGB; errors name the referencing file/key. A PNG or
+    JPEG is checked against the raster limit from its header first (a 30000 x 30000 JPEG of 1 MB
+    decoded to 2.7 GB, then copied to RGB)."""
+    import cv2
+
+    path = Path(path)
+    where = dict(file=file_for_errors or path, line=line, key=key)
+    _checked_header(path, where)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"cannot decode image {path}", **where)
@@ -222,8 +232,9 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
     root : path, optional
         Dataset folder that image paths are relative to.
     load_images : bool
-        Read the images (the camera size comes from the image); when False the
-        image size is read from the optional ``width``/``height`` keys.
+        Read the images (the camera size comes from the image); when False only their
+        headers are read (the checks that need no decoding, and the size; for a file that
+        is no PNG / JPEG the optional ``width``/``height`` keys, default 1600 x 900).
 
     Returns
     -------
@@ -245,8 +256,9 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
         if load_images:
             img = read_image(root / c["image"], key=f"{k}.image", file_for_errors=file_for_errors, line=line)
             size = (img.shape[1], img.shape[0])
-        else:
-            size = (int(c.get("width", 1600)), int(c.get("height", 900)))
+        else:  # validate's deep pass: what eval would refuse, said before the run
+            size = _checked_header(root / c["image"], dict(file=file_for_errors, line=line, key=f"{k}.image")) \
+                or (int(c.get("width", 1600)), int(c.get("height", 900)))
         try:
             cam = Camera(str(c["name"]), np.asarray(c["K"], float), np.asarray(c["T_ego_cam"], float), size)
         except (ValueError, TypeError) as e:
