@@ -582,3 +582,13 @@ def test_validate_reads_camera_image_headers_for_what_eval_would_refuse(tmp_path
     _, errors, _ = validate_dataset(d)  # was valid; eval then failed the sample
     assert len(errors) == 1 and "samples.jsonl:1, key 'sensors.cameras[0]'" in errors[0]
     assert "principal point" in errors[0] and "lies outside" in errors[0]
+
+
+def test_an_ascii_pcd_whose_data_is_one_endless_line_is_refused_at_the_row_cap(tmp_path):
+    from bevclassic.lidar.io import read_point_cloud
+
+    p = tmp_path / "zeros.pcd"  # an ascii header over binary bytes without a newline: read as one line, whole
+    p.write_bytes(_pcd_text("x y z", ["0 0 0"] * 3).encode().rsplit(b"DATA ascii\n", 1)[0] + b"DATA ascii\n"
+                  + bytes(8 << 20))
+    with pytest.raises(InputError, match=r"zeros.pcd:12, key 'DATA': a data row longer than 65536 bytes"):
+        read_point_cloud(p)

@@ -455,6 +455,8 @@ _INTENSITY_FIELDS = ("intensity", "reflectance")
 _RING_FIELDS = ("ring", "laser_number")
 _PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
 _HEADER_MAX_BYTES = 1 << 16
+#: the longest ascii data row read (a row of a few dozen numbers is a few hundred bytes)
+_ASCII_LINE_MAX_BYTES = 1 << 16
 #: the bytes of ascii numbers (digits, sign, point, exponent, nan, inf, infinity): a row holding others
 #: has a token that is no number
 _ASCII_NUMBER_BYTES = b"0123456789+-.eEnNaAiIfFtTyY"
@@ -532,7 +534,11 @@ def _pcd_points(path: Path) -> int:
         rows = 0
         with open(path, "rb") as f:
             f.seek(offset)
-            for number, raw in enumerate(f, start=data_line + 1):
+            # lines read up to a cap: binary bytes under an ascii header (no newline for gigabytes) were read whole
+            for number, raw in enumerate(iter(lambda: f.readline(_ASCII_LINE_MAX_BYTES), b""), start=data_line + 1):
+                if len(raw) == _ASCII_LINE_MAX_BYTES and not raw.endswith(b"\n"):
+                    raise InputError(f"a data row longer than {_ASCII_LINE_MAX_BYTES} bytes: binary data under "
+                                     f"'DATA ascii'?", file=path, line=number, key="DATA")
                 tokens = raw.split()
                 if not tokens:
                     continue
