@@ -592,3 +592,8 @@ def test_an_ascii_pcd_whose_data_is_one_endless_line_is_refused_at_the_row_cap(t
                   + bytes(8 << 20))
     with pytest.raises(InputError, match=r"zeros.pcd:12, key 'DATA': a data row longer than 65536 bytes"):
         read_point_cloud(p)
+    q = tmp_path / "zeros.ply"  # the .ply reader counted its ascii rows the same way
+    q.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                  b"property float z\nend_header\n" + bytes(8 << 20))
+    with pytest.raises(InputError, match=r"zeros.ply:8, key 'format': a data row longer than 65536 bytes"):
+        read_point_cloud(q)

@@ -478,6 +478,16 @@ def _header_lines(path: Path, last: bytes) -> tuple[list[tuple[int, str]], int]:
                      f"header", file=path)
 
 
+def _ascii_rows(f, first: int, path: Path, key: str):
+    """(line number, bytes) of the ascii data rows of ``f`` from its position, each read up to
+    ``_ASCII_LINE_MAX_BYTES``: binary bytes under an ascii header (no newline for gigabytes) were read whole."""
+    for number, raw in enumerate(iter(lambda: f.readline(_ASCII_LINE_MAX_BYTES), b""), start=first):
+        if len(raw) == _ASCII_LINE_MAX_BYTES and not raw.endswith(b"\n"):
+            raise InputError(f"a data row longer than {_ASCII_LINE_MAX_BYTES} bytes: binary data under an ascii "
+                             f"header?", file=path, line=number, key=key)
+        yield number, raw
+
+
 def _pcd_points(path: Path) -> int:
     """Points of a .pcd file after checking its header against its data (ascii, binary,
     binary_compressed); raises InputError naming the field that disagrees."""
@@ -534,11 +544,7 @@ def _pcd_points(path: Path) -> int:
         rows = 0
         with open(path, "rb") as f:
             f.seek(offset)
-            # lines read up to a cap: binary bytes under an ascii header (no newline for gigabytes) were read whole
-            for number, raw in enumerate(iter(lambda: f.readline(_ASCII_LINE_MAX_BYTES), b""), start=data_line + 1):
-                if len(raw) == _ASCII_LINE_MAX_BYTES and not raw.endswith(b"\n"):
-                    raise InputError(f"a data row longer than {_ASCII_LINE_MAX_BYTES} bytes: binary data under "
-                                     f"'DATA ascii'?", file=path, line=number, key="DATA")
+            for number, raw in _ascii_rows(f, data_line + 1, path, "DATA"):
                 tokens = raw.split()
                 if not tokens:
                     continue
@@ -617,7 +623,7 @@ def _ply_points(path: Path) -> int:
         rows = 0
         with open(path, "rb") as f:
             f.seek(offset)
-            rows = sum(1 for raw in f if raw.strip())
+            rows = sum(1 for _, raw in _ascii_rows(f, len(lines) + 1, path, "format") if raw.strip())
         need = sum(e[1] for e in before)
         short = rows < need
         got = f"{rows} data rows where the elements up to vertex need {need}"
