@@ -177,9 +177,12 @@ def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False) -> 
     _STATE.update(_open_state(dataset_dir, config, allow_outside))
 
 
-def _init_worker(dataset_dir: str, config: dict, parent_pid: int, allow_outside: bool = False) -> None:
-    """Pool initializer: tie the worker's life to the parent's, then open the state."""
+def _init_worker(dataset_dir: str, config: dict, parent_pid: int, allow_outside: bool = False,
+                 limits: Mapping[str, str] | None = None) -> None:
+    """Pool initializer: tie the worker's life to the parent's, take the parent's limits (``limits.overrides``),
+    then open the state."""
     die_with_parent(parent_pid)
+    os.environ.update(limits or {})  # this process is ours: its environment carries them to every reader
     _init_state(dataset_dir, config, allow_outside)
 
 
@@ -627,8 +630,10 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
         # spawn, not fork: fork after OpenCV / BLAS threads ran can deadlock. The executor
         # (unlike multiprocessing.Pool) raises BrokenProcessPool when a worker dies instead
         # of respawning it forever.
+        from .limits import overrides
+
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(root, cfg, os.getpid(), allow_outside)) as ex:
+                                 initargs=(root, cfg, os.getpid(), allow_outside, overrides())) as ex:
             pending = set()
             queue = iter(chunks)
             try:

@@ -6,6 +6,9 @@ import os
 from typing import Any, Callable
 
 
+_ALL: list["Limit"] = []
+
+
 class Limit:
     """One limit. ``parse(value, where)`` turns a set or environment value into the limit, or
     raises naming ``where`` (the setter's name or the variable)."""
@@ -13,6 +16,7 @@ class Limit:
     def __init__(self, env: str, default: Any, parse: Callable[[Any, str], Any]):
         self.env, self.default, self.parse = env, default, parse
         self._override = None
+        _ALL.append(self)
 
     def set(self, value, where: str) -> None:
         """This process's limit (None: back to the environment or the default)."""
@@ -24,3 +28,10 @@ class Limit:
             return self._override
         value = os.environ.get(self.env)
         return self.default if value is None or not value.strip() else self.parse(value, self.env)
+
+
+def overrides() -> dict[str, str]:
+    """The limits set in this process, as the environment variables that give a child process the same
+    (eval's pool workers are spawned: a limit set with ``set_max_raster_mb`` held in the parent only, and
+    every sample of ``evaluate(workers=2)`` failed on the environment's limit where ``workers=1`` ran)."""
+    return {lim.env: repr(lim._override) for lim in _ALL if lim._override is not None}

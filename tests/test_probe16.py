@@ -597,3 +597,21 @@ def test_an_ascii_pcd_whose_data_is_one_endless_line_is_refused_at_the_row_cap(t
                   b"property float z\nend_header\n" + bytes(8 << 20))
     with pytest.raises(InputError, match=r"zeros.ply:8, key 'format': a data row longer than 65536 bytes"):
         read_point_cloud(q)
+
+
+# --- a limit set in the process holds in eval's pool workers too --------------------------------------
+def test_a_limit_set_by_the_library_holds_in_evals_pool_workers(tmp_path, monkeypatch):
+    import bevclassic as bc
+    from bevclassic.raster import set_max_raster_mb
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=30, samples=2, town_size_m=800.0)
+    monkeypatch.setenv("BEVCLASSIC_MAX_RASTER_MB", "2")  # the environment's limit: below one map (17 MiB)
+    set_max_raster_mb(4096)  # the script raises it for its own run
+    try:
+        one = bc.evaluate(tmp_path / "d", tmp_path / "r1", workers=1, plots=False)
+        two = bc.evaluate(tmp_path / "d", tmp_path / "r2", workers=2, plots=False)
+    finally:
+        set_max_raster_mb(None)
+    assert one.errors == 0
+    assert two.errors == 0  # every sample failed on the 2 MiB limit in the spawned workers
