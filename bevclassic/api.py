@@ -58,8 +58,8 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, 
     valid : (H, W) bool array, optional
         Where the sensors observed the ground (default: everywhere).
 
-    A :class:`BEVRaster` carries its own resolution and validity: ``resolution`` or
-    ``valid`` given with one is refused (they were ignored without a word).
+    A :class:`BEVRaster` carries its own resolution and validity: with one, a ``resolution``
+    other than its own, or any ``valid``, is refused.
     """
     if isinstance(query, BEVRaster):
         if resolution is not None and float(resolution) != query.resolution:
@@ -115,7 +115,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     ----------
     query : BEVRaster or array
         See :func:`as_query`; ``query_resolution`` (default 0.5) and ``query_valid`` apply to an
-        array (given with a BEVRaster they must agree with it).
+        array (with a BEVRaster, another resolution or any mask is refused).
     map_raster : MapRaster or array
         See :func:`as_map`; ``resolution`` and ``bounds`` apply to an array (given with a
         MapRaster they must agree with it).
