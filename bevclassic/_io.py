@@ -286,7 +286,7 @@ class FolderLock:
         flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
         try:
             self._fd: int | None = os.open(self.path, flags, 0o644)
-        except OSError as e:
+        except OSError:
             if self.path.is_symlink():
                 raise InputError(f"is a symbolic link (to {os.readlink(self.path)}); a run folder's lock is a "
                                  f"plain file: remove the link", file=self.path) from None

@@ -32,6 +32,5 @@ class Limit:
 
 def overrides() -> dict[str, str]:
     """The limits set in this process, as the environment variables that give a child process the same
-    (eval's pool workers are spawned: a limit set with ``set_max_raster_mb`` held in the parent only, and
-    every sample of ``evaluate(workers=2)`` failed on the environment's limit where ``workers=1`` ran)."""
+    (eval's pool workers are spawned: a limit set with ``set_max_raster_mb`` is this process's only)."""
     return {lim.env: repr(lim._override) for lim in _ALL if lim._override is not None}
