@@ -766,6 +766,11 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                     f"the true position ({s.pose.x:g}, {s.pose.y:g}) lies outside the sample's {what} "
                     f"{list(grid.window)}: the localizer searches only there, so this sample scores a miss",
                     file=samples_path, line=s.line, key="pose")))
+            for key, yaw in _yaws(s):
+                if abs(yaw) > 2 * math.pi + 1e-9:  # legal, but a heading in degrees (90) reads as 14 turns + 1.7 rad
+                    warnings.append(str(DatasetError(
+                        f"yaw {yaw:g} is more than 2 pi: degrees? (yaw is in radians, counter-clockwise from +x)",
+                        file=samples_path, line=s.line, key=key)))
             if deep and s.query is not None:
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
@@ -796,6 +801,17 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)},
                "warnings": warnings}
     return ds, errors, summary
+
+
+def _yaws(s: "Sample") -> list[tuple[str, float]]:
+    """(key, yaw) of every heading a sample gives: its pose, its history's and its lidar history's rel_pose."""
+    out = [("pose.yaw", s.pose.yaw)] if s.pose is not None else []
+    out += [(f"history[{j}].rel_pose.yaw", h.rel_pose.yaw) for j, h in enumerate(s.history)]
+    for j, rec in enumerate((s.sensors or {}).get("lidar_history") or []):
+        rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
+        if isinstance(rel, Mapping) and isinstance(rel.get("yaw"), (int, float)) and not isinstance(rel["yaw"], bool):
+            out.append((f"sensors.lidar_history[{j}].rel_pose.yaw", float(rel["yaw"])))
+    return out
 
 
 def _sensor_files(sensors: Mapping) -> list[tuple[str, str]]:

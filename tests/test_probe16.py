@@ -615,3 +615,19 @@ def test_a_limit_set_by_the_library_holds_in_evals_pool_workers(tmp_path, monkey
         set_max_raster_mb(None)
     assert one.errors == 0
     assert two.errors == 0  # every sample failed on the 2 MiB limit in the spawned workers
+
+
+# --- a heading in degrees is a validate warning ---------------------------------------------------------
+def test_a_yaw_beyond_two_pi_is_a_validate_warning_naming_line_and_key(tmp_path):
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=31, samples=2, town_size_m=800.0)
+    lines = [json.loads(t) for t in (d / "samples.jsonl").read_text().splitlines()]
+    lines[1]["pose"]["yaw"] = 90.0  # degrees: read as 14 turns + 1.7 rad, heading recall scored against that
+    (d / "samples.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    _, errors, summary = validate_dataset(d)
+    assert errors == []  # the format allows any yaw: a warning, as for a pose outside its window
+    assert len(summary["warnings"]) == 1
+    assert "samples.jsonl:2, key 'pose.yaw': yaw 90 is more than 2 pi: degrees?" in summary["warnings"][0]
