@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import sys
 import time
@@ -47,7 +48,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text, listing
+from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, listing
 from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
@@ -176,9 +177,12 @@ def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False) -> 
     _STATE.update(_open_state(dataset_dir, config, allow_outside))
 
 
-def _init_worker(dataset_dir: str, config: dict, parent_pid: int, allow_outside: bool = False) -> None:
-    """Pool initializer: tie the worker's life to the parent's, then open the state."""
+def _init_worker(dataset_dir: str, config: dict, parent_pid: int, allow_outside: bool = False,
+                 limits: Mapping[str, str] | None = None) -> None:
+    """Pool initializer: tie the worker's life to the parent's, take the parent's limits (``limits.overrides``),
+    then open the state."""
     die_with_parent(parent_pid)
+    os.environ.update(limits or {})  # this process is ours: its environment carries them to every reader
     _init_state(dataset_dir, config, allow_outside)
 
 
@@ -263,7 +267,7 @@ def _is_run_folder(out: Path) -> bool:
         cfg = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
         if isinstance(cfg, dict) and "localizer" in cfg and "dataset" in cfg:
             return True
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # a config.json nested 100000 deep was a traceback here
         pass
     return (out / PREDICTIONS_FILE).is_file()
 
@@ -279,6 +283,10 @@ def check_run_folder(out: str | Path) -> None:
         raise InputError(f"folder is not empty and is not a bevclassic run folder (no {CONFIG_FILE} of a "
                          f"run, no {PREDICTIONS_FILE}; it holds {listing(entries)}); use a new or empty folder",
                          file=out)
+    pred = out / PREDICTIONS_FILE
+    if pred.is_symlink():  # appended to (and its torn tail cut) in place: through a link, another run's file
+        raise InputError(f"is a symbolic link (to {os.readlink(pred)}); eval appends to its run's predictions "
+                         f"in place, so it would write into that file: copy it here instead", file=pred)
 
 
 def _check_config(out: Path, record: dict) -> list[str]:
@@ -394,12 +402,15 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
     map_indexed = supports_map_index(Localizer(cfg).retriever)
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
+    # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too (it was refused)
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 0):
         raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    if isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
+    limit = None if limit is None else int(limit)
+    workers = int(workers)
     check_limits()  # a bad limit in the environment: one error here, not every sample's
-    out = Path(out)
+    out = check_out_dir(out, option="out")  # a file there was "[Errno 17] File exists" (as the CLI's --out check)
     ds = Dataset(dataset_dir, allow_outside=allow_outside_paths)
     samples = ds.samples[:limit] if limit is not None else list(ds.samples)
     from .registry import query_resolutions
@@ -619,8 +630,10 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
         # spawn, not fork: fork after OpenCV / BLAS threads ran can deadlock. The executor
         # (unlike multiprocessing.Pool) raises BrokenProcessPool when a worker dies instead
         # of respawning it forever.
+        from .limits import overrides
+
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(root, cfg, os.getpid(), allow_outside)) as ex:
+                                 initargs=(root, cfg, os.getpid(), allow_outside, overrides())) as ex:
             pending = set()
             queue = iter(chunks)
             try:

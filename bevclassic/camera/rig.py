@@ -61,6 +61,13 @@ class Camera:
         w, h = (int(v) for v in self.size)
         if w <= 0 or h <= 0:
             raise ValueError(f"camera {self.name}: image size must be positive, got {self.size}")
+        cx, cy = float(K[0, 2]), float(K[1, 2])
+        # a principal point sits near the image centre (nuScenes 0.51 / 0.55 of the width / height, KITTI 0.49 /
+        # 0.49): one outside the middle half is a K of another image size (nuScenes' K, cx 816, with its image
+        # halved to 800 x 450 was projected without a word; a halved synthetic camera put cx at 0.998 W)
+        if not (0.25 * w < cx < 0.75 * w and 0.25 * h < cy < 0.75 * h):
+            raise ValueError(f"camera {self.name}: K's principal point ({cx:g}, {cy:g}) lies outside the middle of "
+                             f"the {w} x {h} image: a K of another image size (a resized or cropped image)?")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "T_ego_cam", T)
         object.__setattr__(self, "size", (w, h))
@@ -146,6 +153,56 @@ def _image_size(path: Path) -> tuple[int, int] | None:
     return None
 
 
+#: EXIF orientation values (tag 0x0112) -> what a viewer does to the stored pixels
+_ORIENTATION = {2: "mirror", 3: "turn 180 degrees", 4: "mirror upside down", 5: "mirror and turn 90 degrees",
+                6: "turn 90 degrees clockwise", 7: "mirror and turn 270 degrees", 8: "turn 90 degrees anticlockwise"}
+
+
+def _exif_orientation(head: bytes) -> int | None:
+    """The EXIF orientation (0x0112) of a JPEG from its first bytes (APP1 sits before the frame), or None."""
+    i = 2
+    while i + 4 <= len(head) and head[i] == 0xFF:
+        marker, size = head[i + 1], int.from_bytes(head[i + 2:i + 4], "big")
+        if marker == 0xE1 and head[i + 4:i + 10] == b"Exif\0\0":
+            t = head[i + 10:i + 2 + size]  # the TIFF block: byte order, magic, offset of IFD0
+            order = {b"II": "little", b"MM": "big"}.get(t[:2])
+            if order is None or len(t) < 8:
+                return None
+            ifd = int.from_bytes(t[4:8], order)
+            n = int.from_bytes(t[ifd:ifd + 2], order) if ifd + 2 <= len(t) else 0
+            for e in range(ifd + 2, min(ifd + 2 + 12 * n, len(t) - 11), 12):
+                if int.from_bytes(t[e:e + 2], order) == 0x0112:
+                    return int.from_bytes(t[e + 8:e + 10], order)
+            return None
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # the frame: no APP1 after it
+            return None
+        i += 2 + size
+    return None
+
+
+def _checked_header(path: Path, where: dict) -> tuple[int, int] | None:
+    """(width, height) of a camera image from its header (None when not a PNG / JPEG), after the checks
+    that need no decoding: the file exists, the raster limit, no EXIF orientation."""
+    from ..raster import check_raster_size
+
+    if not path.is_file():
+        raise InputError(f"image file not found: {path}", **where)
+    size = _image_size(path)
+    if size is not None:  # BGR decode and the RGB copy: 6 bytes a pixel
+        check_raster_size((size[1], size[0]), 3, 2.0, what=f"camera image {path.name}", **where)
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    orientation = _exif_orientation(head) if head[:2] == b"\xff\xd8" else None
+    if orientation in _ORIENTATION:
+        # OpenCV turns the pixels as the tag says (a 1600 x 900 image read as 900 x 1600), while K and T_ego_cam
+        # describe one pixel grid: which one is the user's to say, not ours to guess
+        raise InputError(f"camera image {path.name} carries EXIF orientation {orientation} "
+                         f"({_ORIENTATION[orientation]} when shown); K and T_ego_cam describe one pixel grid: "
+                         f"if it is the stored one, remove the tag (exiftool -Orientation= FILE), if it is the "
+                         f"shown one, turn the pixels and remove the tag (PIL ImageOps.exif_transpose)", **where)
+    return size
+
+
 def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None,
                line: int | None = None) -> np.ndarray:
     """Read a colour image as (H, W, 3) uint8 RGB; errors name the referencing file/key. A PNG or
@@ -153,15 +210,9 @@ def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None
     decoded to 2.7 GB, then copied to RGB)."""
     import cv2
 
-    from ..raster import check_raster_size
-
     path = Path(path)
     where = dict(file=file_for_errors or path, line=line, key=key)
-    if not path.is_file():
-        raise InputError(f"image file not found: {path}", **where)
-    size = _image_size(path)
-    if size is not None:  # BGR decode and the RGB copy: 6 bytes a pixel
-        check_raster_size((size[1], size[0]), 3, 2.0, what=f"camera image {path.name}", **where)
+    _checked_header(path, where)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"cannot decode image {path}", **where)
@@ -181,8 +232,9 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
     root : path, optional
         Dataset folder that image paths are relative to.
     load_images : bool
-        Read the images (the camera size comes from the image); when False the
-        image size is read from the optional ``width``/``height`` keys.
+        Read the images (the camera size comes from the image); when False only their
+        headers are read (the checks that need no decoding, and the size; for a file that
+        is no PNG / JPEG the optional ``width``/``height`` keys, default 1600 x 900).
 
     Returns
     -------
@@ -204,8 +256,9 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
         if load_images:
             img = read_image(root / c["image"], key=f"{k}.image", file_for_errors=file_for_errors, line=line)
             size = (img.shape[1], img.shape[0])
-        else:
-            size = (int(c.get("width", 1600)), int(c.get("height", 900)))
+        else:  # validate's deep pass: what eval would refuse, said before the run
+            size = _checked_header(root / c["image"], dict(file=file_for_errors, line=line, key=f"{k}.image")) \
+                or (int(c.get("width", 1600)), int(c.get("height", 900)))
         try:
             cam = Camera(str(c["name"]), np.asarray(c["K"], float), np.asarray(c["T_ego_cam"], float), size)
         except (ValueError, TypeError) as e:

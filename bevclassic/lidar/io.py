@@ -278,21 +278,28 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
         raise InputError(f"{int(far.sum())} of {int(finite.sum())} points lie more than {_MAX_COORD_M:g} m from the "
                          f"sensor (e.g. {xyz[finite][far][0].round(1).tolist()}): millimetres, or a map / world "
                          f"frame? A sweep is read in metres in its sensor (or ego) frame", file=path)
+    if ring is not None:
+        ring = np.asarray(ring).reshape(-1)[finite]
+        # a laser index is whole numbers an int16 holds (PointCloud keeps int16): a column of NaN, of
+        # timestamps or of 10**6 is none, and is dropped (an .npz ring with NaN was read as laser 0, with a
+        # numpy "invalid value encountered in cast" warning printed; 10**6 wrapped round to 16960)
+        whole = ring.dtype.kind in "biu" or (np.all(np.isfinite(ring)) and np.all(ring == np.round(ring)))
+        lim = np.iinfo(np.int16)
+        if ring.dtype.kind not in "biuf" or not whole or ring.min() < lim.min or ring.max() > lim.max:
+            ring = None
     return PointCloud(xyz[finite].astype(np.float32),
-                      None if inten is None else inten[finite].astype(np.float32),
-                      None if ring is None else np.asarray(ring).reshape(-1)[finite], n_drop)
+                      None if inten is None else inten[finite].astype(np.float32), ring, n_drop)
 
 
 def _columns(arr: np.ndarray, path) -> tuple:
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise InputError(f"expected an (N, >=3) array of x, y, z[, intensity[, ring]], got shape "
                          f"{arr.shape}", file=path)
+    if arr.shape[0] <= 5 < arr.shape[1]:  # (3, 3000) said "only 3 of 3 points are finite ... 50 are needed"
+        raise InputError(f"array of shape {arr.shape} holds the points as columns; an (N, >=3) array holds one "
+                         f"point per row (x, y, z[, intensity[, ring]]): transpose it", file=path)
     inten = arr[:, 3] if arr.shape[1] >= 4 else None
-    ring = arr[:, 4] if arr.shape[1] >= 5 else None
-    if ring is not None and np.all(np.isfinite(ring)):
-        ring = ring.astype(np.int64)
-    else:
-        ring = None
+    ring = arr[:, 4] if arr.shape[1] >= 5 else None  # kept by _clean only when it is a laser index
     return arr[:, :3], inten, ring
 
 
@@ -427,11 +434,16 @@ def _read_open3d(path: Path, fmt: str):
     # data first; the tensor reader keeps every field (the legacy one drops intensity)
     n = _pcd_points(path) if fmt == "pcd" else _ply_points(path)
     o3d = require("open3d")
-    cloud = o3d.t.io.read_point_cloud(str(path), format=fmt)
+    # open3d prints its warnings to stdout ("[Open3D WARNING] Read PCD failed: unable to parse header."), and
+    # the library never prints: what they say is raised below
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        cloud = o3d.t.io.read_point_cloud(str(path), format=fmt)
     fields = {name: cloud.point[name].numpy() for name in cloud.point}
     xyz = fields.get("positions", np.zeros((0, 3)))
     if len(xyz) != n:
-        raise InputError(f"open3d read {len(xyz)} points where the header declares {n}", file=path)
+        why = " (open3d could not parse its header: keywords in capitals, as FIELDS, POINTS, DATA?)" \
+            if not len(xyz) and fmt == "pcd" else ""
+        raise InputError(f"open3d read {len(xyz)} points where the header declares {n}{why}", file=path)
     inten = next((fields[k] for k in _INTENSITY_FIELDS if k in fields), None)
     ring = next((fields[k] for k in _RING_FIELDS if k in fields), None)
     # an rgb/colors field is colour, not return intensity: it is not used
@@ -443,6 +455,11 @@ _INTENSITY_FIELDS = ("intensity", "reflectance")
 _RING_FIELDS = ("ring", "laser_number")
 _PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
 _HEADER_MAX_BYTES = 1 << 16
+#: the longest ascii data row read (a row of a few dozen numbers is a few hundred bytes)
+_ASCII_LINE_MAX_BYTES = 1 << 16
+#: the bytes of ascii numbers (digits, sign, point, exponent, nan, inf, infinity): a row holding others
+#: has a token that is no number
+_ASCII_NUMBER_BYTES = b"0123456789+-.eEnNaAiIfFtTyY"
 
 
 def _header_lines(path: Path, last: bytes) -> tuple[list[tuple[int, str]], int]:
@@ -459,6 +476,16 @@ def _header_lines(path: Path, last: bytes) -> tuple[list[tuple[int, str]], int]:
             return lines, offset
     raise InputError(f"no '{last.decode()}' line in the first {_HEADER_MAX_BYTES} bytes: not a valid "
                      f"header", file=path)
+
+
+def _ascii_rows(f, first: int, path: Path, key: str):
+    """(line number, bytes) of the ascii data rows of ``f`` from its position, each read up to
+    ``_ASCII_LINE_MAX_BYTES``: binary bytes under an ascii header (no newline for gigabytes) were read whole."""
+    for number, raw in enumerate(iter(lambda: f.readline(_ASCII_LINE_MAX_BYTES), b""), start=first):
+        if len(raw) == _ASCII_LINE_MAX_BYTES and not raw.endswith(b"\n"):
+            raise InputError(f"a data row longer than {_ASCII_LINE_MAX_BYTES} bytes: binary data under an ascii "
+                             f"header?", file=path, line=number, key=key)
+        yield number, raw
 
 
 def _pcd_points(path: Path) -> int:
@@ -505,6 +532,9 @@ def _pcd_points(path: Path) -> int:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"no {missing} in FIELDS {names}", file=path, line=line, key="FIELDS")
+    twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # "_": PCL's padding
+    if twice:  # open3d keeps the last of them: "x y z z" read the intensity column as z
+        raise InputError(f"field(s) {twice} named twice in FIELDS {names}", file=path, line=line, key="FIELDS")
     data_line, data = field("DATA")
     kind = data[0].lower() if data else ""
     record = sum(s * c for s, c in zip(sizes, counts))
@@ -514,12 +544,15 @@ def _pcd_points(path: Path) -> int:
         rows = 0
         with open(path, "rb") as f:
             f.seek(offset)
-            for number, raw in enumerate(f, start=data_line + 1):
+            for number, raw in _ascii_rows(f, data_line + 1, path, "DATA"):
                 tokens = raw.split()
                 if not tokens:
                     continue
                 if len(tokens) != per_row:
                     raise InputError(f"{len(tokens)} values where FIELDS x COUNT gives {per_row}",
+                                     file=path, line=number, key="DATA")
+                if raw.translate(None, _ASCII_NUMBER_BYTES).strip():  # open3d reads "zz" as 0.0, silently
+                    raise InputError(f"not a number in {raw.decode('ascii', errors='replace').strip()[:80]!r}",
                                      file=path, line=number, key="DATA")
                 rows += 1
         got = f"{rows} rows"
@@ -575,9 +608,13 @@ def _ply_points(path: Path) -> int:
     v = names.index("vertex")
     _, n, line, props = elements[v]
     _check_points(n, path, "element vertex", line=line)
-    missing = [c for c in "xyz" if c not in [p[0] for p in props if p]]
+    pnames = [p[0] for p in props if p]
+    missing = [c for c in "xyz" if c not in pnames]
     if missing:
         raise InputError(f"vertex has no {missing} property", file=path, line=line, key="element vertex")
+    twice = sorted({q for q in pnames if pnames.count(q) > 1})  # as a .pcd's FIELDS: one column each
+    if twice:
+        raise InputError(f"vertex property(ies) {twice} named twice", file=path, line=line, key="element vertex")
     before = elements[:v + 1]
     if any(p is None for e in before for p in e[3]):
         return n  # a list property before the vertices: sizes vary, nothing to check against
@@ -586,7 +623,7 @@ def _ply_points(path: Path) -> int:
         rows = 0
         with open(path, "rb") as f:
             f.seek(offset)
-            rows = sum(1 for raw in f if raw.strip())
+            rows = sum(1 for _, raw in _ascii_rows(f, len(lines) + 1, path, "format") if raw.strip())
         need = sum(e[1] for e in before)
         short = rows < need
         got = f"{rows} data rows where the elements up to vertex need {need}"

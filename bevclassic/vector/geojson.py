@@ -14,7 +14,9 @@ files (the nuScenes ones) hold metres in a local frame. Which one a file holds i
 by ``wgs84`` (True / False), else by a ``crs`` member (a geographic CRS such as
 ``urn:ogc:def:crs:OGC:1.3:CRS84`` or ``EPSG:4326`` -> degrees; Web Mercator
 ``EPSG:3857`` -> unprojected to degrees first, its "metres" are not ground metres;
-any other projected CRS, e.g. a UTM zone -> metres as given), else by the coordinate
+any other projected CRS, e.g. a UTM zone -> metres as given, or scaled to metres when
+its unit is another, as the US survey foot of State Plane zones; a geocentric or
+vertical CRS is refused), else by the coordinate
 ranges (:func:`bevclassic.geodesy.looks_like_lonlat`: all within +-180/+-90 and
 spanning at most 5 units). Degrees are projected with :mod:`bevclassic.geodesy` (UTM of
 the map centre minus a whole-km offset; frame ``geojson:<stem>:utm32N-(...)``) and the
@@ -94,8 +96,14 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         if not isinstance(feat, Mapping) or not isinstance(feat.get("geometry"), Mapping):
             raise InputError("a Feature needs a geometry object", file=path, key=f"{key}.geometry")
         props = feat.get("properties") or {}
+        if not isinstance(props, Mapping):
+            raise InputError(f"must be an object (or null), got {type(props).__name__}", file=path,
+                             key=f"{key}.properties")
         fid = str(feat.get("id", props.get("id", key)))
         raw = props.get(class_property)
+        if isinstance(raw, (list, dict)):
+            raise InputError(f"must be a class name, got {raw!r:.60}", file=path,
+                             key=f"{key}.properties.{class_property}")
         cls = cmap.get(raw) if raw is not None else default_class
         if cls is None:
             if raw is None:
@@ -124,7 +132,12 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                     features.append(f)
         else:
             parts = [coords] if gtype == "LineString" else coords
-            dashed = bool(props.get("dashed", False))
+            dashed = props.get("dashed")
+            # bool("false") is True: a GIS export's text "false" drew a solid line dashed
+            if dashed not in (None, True, False, 0, 1):
+                raise InputError(f"must be true or false, got {dashed!r:.40}", file=path,
+                                 key=f"{key}.properties.dashed")
+            dashed = bool(dashed)
             for j, pts in enumerate(parts):
                 features.append(make_line(pts, id=fid if gtype == "LineString" else f"{fid}[{j}]", cls=cls,
                                           width_m=props.get("width_m"), dash_m=dash_m if dashed else None,
@@ -157,7 +170,11 @@ def _crs_name(d) -> str | None:
     crs = d.get("crs")
     if crs is None:
         return None
-    name = crs.get("properties", {}).get("name") if isinstance(crs, Mapping) else crs
+    if isinstance(crs, Mapping):
+        props = crs.get("properties")  # {"properties": [..]} was an AttributeError traceback
+        name = props.get("name") if isinstance(props, Mapping) else None
+    else:
+        name = crs
     if not isinstance(name, str) or not name:
         return "?"
     return name
@@ -191,7 +208,17 @@ def _projector(d, items, path, wgs84):
             if len(a):
                 lon, lat = pre.transform(a[:, 0], a[:, 1])
                 a = np.c_[lon, lat]
+        elif not crs.is_projected:  # geocentric X/Y/Z, a vertical datum: no map plane to read x, y in
+            kind = "geocentric" if crs.is_geocentric else "vertical" if crs.is_vertical else "not projected"
+            raise InputError(f"coordinate reference system {crs_name!r} ({crs.name}) is {kind}: its x, y are "
+                             f"no map plane; reproject the file to a projected CRS (e.g. a UTM zone) or to "
+                             f"longitude/latitude", file=path, key="crs")
         else:
+            unit = crs.axis_info[0]
+            if abs(unit.unit_conversion_factor - 1.0) > 1e-12:  # a State Plane zone in US survey feet
+                return _scaled(unit.unit_conversion_factor), (
+                    f"crs {crs_name}: coordinates in {unit.unit_name} scaled to metres "
+                    f"(x {unit.unit_conversion_factor:.10g})")
             wgs84, how = False, f"crs {crs_name}: coordinates read as metres as given"
     elif wgs84 is None:
         wgs84 = looks_like_lonlat(a)
@@ -216,6 +243,17 @@ def _projector(d, items, path, wgs84):
     project.name = proj.name
     project.projection = proj
     return project, how
+
+
+def _scaled(factor: float):
+    """Nested coordinate lists multiplied by ``factor`` (metres per unit of a projected CRS)."""
+    def project(c):
+        if c and isinstance(c[0], (int, float)):
+            return [float(v) * factor for v in c[:2]]
+        return [project(x) for x in c]
+    project.name = f"x{factor:.10g}"
+    project.projection = None
+    return project
 
 
 def write_geojson(vmap: VectorMap, path: str | Path) -> Path:
