@@ -125,6 +125,21 @@ def _probe_writable(folder: Path, *, option: str, target: Path) -> None:
     os.unlink(tmp)
 
 
+def byte_windows(path: str | Path, *, chunk: int = 1 << 22, overlap: int = 4096):
+    """The bytes of the file ``path`` as successive windows of about ``chunk`` bytes, each starting
+    with the last ``overlap`` bytes of the one before: a pattern up to ``overlap`` bytes long that a
+    window's edge cuts is found whole in the next, while memory stays bounded by the window."""
+    tail = b""
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(chunk)
+            if not block:
+                return
+            window = tail + block
+            yield window
+            tail = window[-overlap:]
+
+
 def nearest_existing(path: Path) -> Path:
     p = path.absolute()
     while not p.exists() and p != p.parent:

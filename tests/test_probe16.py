@@ -328,14 +328,21 @@ def test_osm_skips_what_the_editor_deleted_and_says_so(tmp_path):
 
 
 # --- bc.localize: a resolution / bounds / mask given with a raster object is not ignored -------------
-def test_localize_refuses_a_resolution_bounds_or_mask_that_a_raster_object_would_ignore():
+def _crossing_world():
+    """A 200 m map of two crossing roads and the query at a pose on one of them."""
     import bevclassic as bc
 
     m = np.zeros((6, 400, 400), bool)
     m[0, 190:210, :] = True
     m[0, :, 100:115] = True
     world = bc.MapRaster(m, bc.CLASSES, bc.MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
-    q = bc.render_query(world, bc.Pose2D(60.0, 100.0, 0.3))
+    return world, bc.render_query(world, bc.Pose2D(60.0, 100.0, 0.3))
+
+
+def test_localize_refuses_a_resolution_bounds_or_mask_that_a_raster_object_would_ignore():
+    import bevclassic as bc
+
+    world, q = _crossing_world()
     # each was silently dropped: the raster's own frame / mask was used
     with pytest.raises(ValueError, match="query is a BEVRaster at 0.5 m/px; query_resolution=0.25"):
         bc.localize(q, world, query_resolution=0.25)
@@ -352,11 +359,7 @@ def test_localize_refuses_a_resolution_bounds_or_mask_that_a_raster_object_would
 def test_localize_refuses_preset_or_overrides_beside_a_localizer_they_would_not_change():
     import bevclassic as bc
 
-    m = np.zeros((6, 400, 400), bool)
-    m[0, 190:210, :] = True
-    m[0, :, 100:115] = True
-    world = bc.MapRaster(m, bc.CLASSES, bc.MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
-    q = bc.render_query(world, bc.Pose2D(60.0, 100.0, 0.3))
+    world, q = _crossing_world()
     loc = bc.Localizer()
     for kw in ({"overrides": {"top_k": 3}}, {"preset": "accurate"}):  # both were dropped: loc's config ran
         with pytest.raises(ValueError, match="localizer= is already configured"):

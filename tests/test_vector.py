@@ -384,3 +384,14 @@ def test_dataset_from_map_checks_res_and_raster_size(tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 1 and re.search(message, err), err
         assert not (tmp_path / f"ds{res}").exists()                 # nothing half-written to trust
+
+
+def test_byte_windows_find_a_pattern_cut_by_a_window_edge(tmp_path):
+    from bevclassic._io import byte_windows
+
+    p = tmp_path / "f.osm"
+    p.write_bytes(b"x" * 97 + b"NEEDLE" + b"y" * 50)  # the window edge at byte 100 cuts NEEDLE
+    windows = list(byte_windows(p, chunk=100, overlap=8))
+    assert [len(w) for w in windows] == [100, 61] and b"NEEDLE" not in windows[0]
+    assert any(b"NEEDLE" in w for w in windows)
+    assert b"".join(w[8 if i else 0:] for i, w in enumerate(windows)) == p.read_bytes()  # nothing lost

@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 from typing import Callable
 
+from .._io import byte_windows
 from ..errors import InputError
 from .model import VectorMap
 
@@ -50,19 +51,11 @@ READERS: dict[str, Callable[..., VectorMap]] = {
 _LANELET_TAG = re.compile(rb"""k\s*=\s*["']type["']\s+v\s*=\s*["']lanelet["']""")
 
 
-def _is_lanelet2_xml(path: Path, chunk: int = 1 << 22) -> bool:
+def _is_lanelet2_xml(path: Path) -> bool:
     """True when a plain OSM XML holds a ``type=lanelet`` relation: Lanelet2 maps are OSM
     XML too, so the content decides. Streams the file (relations come last) and stops at
     the first hit."""
-    tail = b""
-    with open(path, "rb") as f:
-        while True:
-            block = f.read(chunk)
-            if not block:
-                return False
-            if _LANELET_TAG.search(tail + block):
-                return True
-            tail = block[-64:]
+    return any(_LANELET_TAG.search(window) for window in byte_windows(path, overlap=64))
 
 
 def guess_format(path: str | Path) -> str:

@@ -81,6 +81,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
+from .._io import byte_windows
 from ..errors import InputError
 from ..geodesy import Projection, projection_for
 from .model import LINE_WIDTH_M, VectorMap, make_area, make_area_from_geometry, make_line
@@ -115,25 +116,21 @@ _DELETE_TAG = re.compile(rb"<(node|way|relation)\s[^>]*?\baction\s*=\s*[\"']dele
 _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
 
 
-def _editor_deleted(path: Path, chunk: int = 1 << 22) -> dict[str, set[int]]:
+def _editor_deleted(path: Path) -> dict[str, set[int]]:
     """Ids of the elements an editor marked deleted in a plain ``.osm`` XML (JOSM saves a deletion not
     yet uploaded as ``action='delete'``, the element still in the file with its nodes and tags; libosmium
     does not read that attribute). Streams the file; compressed and ``.pbf`` files hold no such marks."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
     if not path.name.lower().endswith(".osm"):
         return out
-    tail = b""
-    with open(path, "rb") as f:
-        while True:
-            block = f.read(chunk)
-            if not block:
-                return out
-            text = tail + block
-            for m in (_DELETE_TAG.finditer(text) if b"delete" in text else ()):  # the test alone: ~10x faster
-                i = _ID_ATTR.search(m.group(0))
-                if i:
-                    out[m.group(1).decode()].add(int(i.group(1)))
-            tail = text[-4096:]  # a tag cut by the block edge is found whole in the next pass
+    # a tag cut by a window's edge is found whole in the next (the windows overlap by 4 KiB); one
+    # found twice is one id
+    for text in byte_windows(path, overlap=4096):
+        for m in (_DELETE_TAG.finditer(text) if b"delete" in text else ()):  # the test alone: ~10x faster
+            i = _ID_ATTR.search(m.group(0))
+            if i:
+                out[m.group(1).decode()].add(int(i.group(1)))
+    return out
 
 
 def _note(notes: dict[str, int], what: str, n: int = 1) -> None:
