@@ -267,7 +267,7 @@ def _is_run_folder(out: Path) -> bool:
         cfg = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
         if isinstance(cfg, dict) and "localizer" in cfg and "dataset" in cfg:
             return True
-    except (OSError, ValueError, RecursionError):  # a config.json nested 100000 deep was a traceback here
+    except (OSError, ValueError, RecursionError):  # RecursionError: a config.json nested thousands deep
         pass
     return (out / PREDICTIONS_FILE).is_file()
 
@@ -402,7 +402,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
     map_indexed = supports_map_index(Localizer(cfg).retriever)
-    # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too (it was refused)
+    # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 0):
         raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1:

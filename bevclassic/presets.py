@@ -108,13 +108,14 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     """
     from .localizer import LocalizerConfig
 
-    name_or_file = name_or_file or DEFAULT_PRESET
-    if isinstance(name_or_file, Mapping):  # bc.localize(preset=bc.preset("accurate")) was a TypeError
+    if name_or_file is None or name_or_file == "":
+        name_or_file = DEFAULT_PRESET
+    if isinstance(name_or_file, Mapping):  # options themselves (bc.localize(preset=bc.preset("accurate")))
         base, label = name_or_file, "custom"
     elif not isinstance(name_or_file, (str, os.PathLike)):
         raise ConfigError(f"a preset is a name ({', '.join(PRESETS)}), a JSON file or a mapping of localizer "
                           f"options, got {type(name_or_file).__name__} {name_or_file!r:.40}")
-    elif os.fspath(name_or_file).endswith(".json"):  # a Path had no .endswith: an AttributeError
+    elif os.fspath(name_or_file).endswith(".json"):  # a str or a Path
         path = Path(name_or_file)
         if not path.is_file():
             raise ConfigError(f"preset file not found: {path}")

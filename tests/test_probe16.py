@@ -534,6 +534,31 @@ def test_a_camera_whose_principal_point_lies_outside_its_image_is_refused(tmp_pa
     assert cam.size == (1600, 900) and img.shape == (900, 1600, 3)
 
 
+def test_validate_takes_a_camera_size_from_images_without_a_readable_header_and_accepts_crops(tmp_path):
+    # review16b: a BMP (no PNG / JPEG header) and a JPEG with 64 KiB before its frame header were checked
+    # against a made-up 1600 x 900; a camera cut to its lower half (cy 41.5 of 450) was refused as "another size"
+    import cv2
+
+    from bevclassic.camera.rig import _image_size, cameras_from_sensors
+
+    K = [[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]
+    T = [[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]]
+    cv2.imwrite(str(tmp_path / "a.bmp"), np.zeros((480, 640, 3), np.uint8))
+    jpg = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
+    pad = b"\xff\xfe" + (0xFFF0).to_bytes(2, "big") + bytes(0xFFEE)  # a 64 KiB comment segment
+    (tmp_path / "padded.jpg").write_bytes(jpg[:2] + pad + jpg[2:])
+    assert _image_size(tmp_path / "padded.jpg") == (640, 480)
+    for name in ("a.bmp", "padded.jpg"):
+        sensors = {"cameras": [{"name": "c", "image": name, "K": K, "T_ego_cam": T}]}
+        (cam, img), = cameras_from_sensors(sensors, tmp_path, load_images=False)  # validate's deep pass
+        assert cam.size == (640, 480) and img is None
+    nus = [[1266.0, 0.0, 816.0], [0.0, 1266.0, 41.5], [0.0, 0.0, 1.0]]  # CAM_FRONT's K, its lower half kept
+    cv2.imwrite(str(tmp_path / "lower.jpg"), np.zeros((450, 1600, 3), np.uint8))
+    sensors = {"cameras": [{"name": "CAM_FRONT", "image": "lower.jpg", "K": nus, "T_ego_cam": T}]}
+    (cam, _), = cameras_from_sensors(sensors, tmp_path)
+    assert cam.size == (1600, 450)
+
+
 # --- a sensor -> ego transform in millimetres is named, not applied ----------------------------------
 def test_a_sensor_mounting_in_millimetres_is_refused_naming_line_and_key(tmp_path):
     from bevclassic.dataset import validate_dataset
@@ -634,3 +659,17 @@ def test_a_yaw_beyond_two_pi_is_a_validate_warning_naming_line_and_key(tmp_path)
     assert errors == []  # the format allows any yaw: a warning, as for a pose outside its window
     assert len(summary["warnings"]) == 1
     assert "samples.jsonl:2, key 'pose.yaw': yaw 90 is more than 2 pi: degrees?" in summary["warnings"][0]
+
+
+def test_an_empty_options_mapping_is_a_custom_preset_and_an_empty_sweep_reads_quietly(tmp_path, recwarn):
+    # review16b: preset={} ran as "fast"; a sweep with no finite point and a ring column was a bare
+    # ValueError from an empty reduction, with numpy's "Mean of empty slice" printed
+    from bevclassic.lidar.io import read_point_cloud
+    from bevclassic.presets import resolve
+
+    assert resolve({})[0] == "custom" and resolve(None)[0] == "fast"
+    p = tmp_path / "empty.npy"
+    np.save(p, np.full((10, 5), np.nan))
+    pc = read_point_cloud(p, "npy", min_points=0)
+    assert len(pc.xyz) == 0 and pc.n_dropped == 10
+    assert not [w for w in recwarn.list if issubclass(w.category, RuntimeWarning)]

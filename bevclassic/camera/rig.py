@@ -62,12 +62,15 @@ class Camera:
         if w <= 0 or h <= 0:
             raise ValueError(f"camera {self.name}: image size must be positive, got {self.size}")
         cx, cy = float(K[0, 2]), float(K[1, 2])
-        # a principal point sits near the image centre (nuScenes 0.51 / 0.55 of the width / height, KITTI 0.49 /
-        # 0.49): one outside the middle half is a K of another image size (nuScenes' K, cx 816, with its image
-        # halved to 800 x 450 was projected without a word; a halved synthetic camera put cx at 0.998 W)
-        if not (0.25 * w < cx < 0.75 * w and 0.25 * h < cy < 0.75 * h):
+        # a principal point sits near the middle of the width (nuScenes 0.51, KITTI 0.49): one outside the
+        # middle half is a K of another image size (an image resized, its K kept). Its height may lie anywhere
+        # inside the image: BEV pipelines crop the sky off (nuScenes' lower half puts cy at 41 of 450)
+        if not 0.25 * w < cx < 0.75 * w:
             raise ValueError(f"camera {self.name}: K's principal point ({cx:g}, {cy:g}) lies outside the middle of "
-                             f"the {w} x {h} image: a K of another image size (a resized or cropped image)?")
+                             f"the {w} x {h} image: a K of another image size (a resized image)?")
+        if not 0.0 < cy < h:
+            raise ValueError(f"camera {self.name}: K's principal point ({cx:g}, {cy:g}) lies outside the {w} x {h} "
+                             f"image: a K of another image size (a resized or cropped image)?")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "T_ego_cam", T)
         object.__setattr__(self, "size", (w, h))
@@ -135,22 +138,24 @@ class Camera:
 
 
 def _image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's or JPEG's header, without decoding it; None for other files."""
+    """(width, height) from a PNG's or JPEG's header, without decoding it; None for other files. A JPEG's
+    segments are skipped by their lengths, so a large EXIF, ICC or XMP block before the frame costs nothing."""
     with open(path, "rb") as f:
-        head = f.read(1 << 16)
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
-        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    if head[:2] != b"\xff\xd8":
-        return None
-    i = 2
-    while i + 9 <= len(head):  # JPEG segments up to the frame header (SOF0-15 but DHT, JPG, DAC)
-        if head[i] != 0xFF:
+        head = f.read(24)
+        if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
+            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if head[:2] != b"\xff\xd8":
             return None
-        marker, size = head[i + 1], int.from_bytes(head[i + 2:i + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            return int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big")
-        i += 2 + size
-    return None
+        at = 2
+        while True:  # JPEG segments up to the frame header (SOF0-15 but DHT, JPG, DAC)
+            f.seek(at)
+            seg = f.read(9)
+            if len(seg) < 4 or seg[0] != 0xFF:
+                return None
+            marker, size = seg[1], int.from_bytes(seg[2:4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                return (int.from_bytes(seg[7:9], "big"), int.from_bytes(seg[5:7], "big")) if len(seg) == 9 else None
+            at += 2 + size
 
 
 #: EXIF orientation values (tag 0x0112) -> what a viewer does to the stored pixels
@@ -178,6 +183,15 @@ def _exif_orientation(head: bytes) -> int | None:
             return None
         i += 2 + size
     return None
+
+
+def _decoded_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) of an image OpenCV decodes; None when it cannot (only a camera preset reads the
+    pixels, so validate does not refuse such a file for that alone)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return None if img is None else (int(img.shape[1]), int(img.shape[0]))
 
 
 def _checked_header(path: Path, where: dict) -> tuple[int, int] | None:
@@ -257,8 +271,9 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
             img = read_image(root / c["image"], key=f"{k}.image", file_for_errors=file_for_errors, line=line)
             size = (img.shape[1], img.shape[0])
         else:  # validate's deep pass: what eval would refuse, said before the run
-            size = _checked_header(root / c["image"], dict(file=file_for_errors, line=line, key=f"{k}.image")) \
-                or (int(c.get("width", 1600)), int(c.get("height", 900)))
+            size = _checked_header(root / c["image"], dict(file=file_for_errors, line=line, key=f"{k}.image"))
+            if size is None:  # not a PNG / JPEG (a BMP, a TIFF): decoded, as a camera preset would read it
+                size = _decoded_size(root / c["image"]) or (int(c.get("width", 1600)), int(c.get("height", 900)))
         try:
             cam = Camera(str(c["name"]), np.asarray(c["K"], float), np.asarray(c["T_ego_cam"], float), size)
         except (ValueError, TypeError) as e:

@@ -274,18 +274,19 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
                          f"dropped); at least {min_points} are needed", file=path)
     far = np.abs(xyz[finite]).max(axis=1) > _MAX_COORD_M
-    if far.mean() > 0.5:  # no sweep is mostly beyond any lidar's range: another unit or a world frame
+    if far.size and far.mean() > 0.5:  # no sweep is mostly beyond any lidar's range: another unit or a world frame
         raise InputError(f"{int(far.sum())} of {int(finite.sum())} points lie more than {_MAX_COORD_M:g} m from the "
                          f"sensor (e.g. {xyz[finite][far][0].round(1).tolist()}): millimetres, or a map / world "
                          f"frame? A sweep is read in metres in its sensor (or ego) frame", file=path)
     if ring is not None:
         ring = np.asarray(ring).reshape(-1)[finite]
         # a laser index is whole numbers an int16 holds (PointCloud keeps int16): a column of NaN, of
-        # timestamps or of 10**6 is none, and is dropped (an .npz ring with NaN was read as laser 0, with a
-        # numpy "invalid value encountered in cast" warning printed; 10**6 wrapped round to 16960)
+        # timestamps or of 10**6 is none, and is dropped rather than cast (NaN would become laser 0, 10**6
+        # would wrap round)
         whole = ring.dtype.kind in "biu" or (np.all(np.isfinite(ring)) and np.all(ring == np.round(ring)))
         lim = np.iinfo(np.int16)
-        if ring.dtype.kind not in "biuf" or not whole or ring.min() < lim.min or ring.max() > lim.max:
+        if (ring.dtype.kind not in "biuf" or not whole
+                or (ring.size and (ring.min() < lim.min or ring.max() > lim.max))):
             ring = None
     return PointCloud(xyz[finite].astype(np.float32),
                       None if inten is None else inten[finite].astype(np.float32), ring, n_drop)
@@ -295,7 +296,7 @@ def _columns(arr: np.ndarray, path) -> tuple:
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise InputError(f"expected an (N, >=3) array of x, y, z[, intensity[, ring]], got shape "
                          f"{arr.shape}", file=path)
-    if arr.shape[0] <= 5 < arr.shape[1]:  # (3, 3000) said "only 3 of 3 points are finite ... 50 are needed"
+    if arr.shape[0] <= 5 < arr.shape[1]:  # a few rows of thousands of columns: points stored as columns
         raise InputError(f"array of shape {arr.shape} holds the points as columns; an (N, >=3) array holds one "
                          f"point per row (x, y, z[, intensity[, ring]]): transpose it", file=path)
     inten = arr[:, 3] if arr.shape[1] >= 4 else None

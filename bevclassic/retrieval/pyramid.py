@@ -278,9 +278,8 @@ class PyramidRetriever:
         fine_wide_search_m: float = 8.0
         #: centre the fine search on the coarse peak refined by parabola (sub-cell of 4 m)
         coarse_subpixel: bool = False
-        #: coarse peaks kept (with ``headings_per_peak`` headings each) and the most of those pairs
-        #: refined: with 20 / 20 the truth of a noisy or hard query was often not among them
-        #: (``eval/results/retrieval_notes.md``, session 16)
+        #: coarse peaks kept (with ``headings_per_peak`` headings each); ``max_pairs`` of those pairs are
+        #: refined (both chosen in ``eval/results/retrieval_notes.md``)
         peaks: int = 40
         nms_radius_m: float = 12.0
         headings_per_peak: int = 2

@@ -171,7 +171,7 @@ def _crs_name(d) -> str | None:
     if crs is None:
         return None
     if isinstance(crs, Mapping):
-        props = crs.get("properties")  # {"properties": [..]} was an AttributeError traceback
+        props = crs.get("properties")  # any JSON value: only a mapping names the crs
         name = props.get("name") if isinstance(props, Mapping) else None
     else:
         name = crs

@@ -82,7 +82,7 @@ def guess_format(path: str | Path) -> str:
             return "geojson"
         if '"drivable_areas"' in head or '"lane_segments"' in head or '"pedestrian_crossings"' in head:
             return "av2"
-        if path.suffix.lower() != ".json":  # a shapefile, a raster, notes: was "foo.shp:1: malformed JSON"
+        if path.suffix.lower() != ".json":  # a shapefile, a raster, notes: not a JSON file at all
             what = " (a raster: a vector map is drawn into one by `map render`)" if head.startswith(
                 ("\x89PNG", "\ufffdPNG")) or path.suffix.lower() in (".png", ".jpg", ".tif", ".tiff") else ""
             raise InputError(f"cannot tell the map format from the file{what}: nuScenes, Argoverse 2 and "
