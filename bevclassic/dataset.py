@@ -30,8 +30,8 @@ from ._io import json_loads, listing, load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
-from .raster import (_PNG_COLOR, CLASSES, BEVRaster, MapRaster, check_raster_size, read_bitmask_png,
-                     write_bitmask_png)
+from .raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
+                     read_bitmask_png, write_bitmask_png)
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
@@ -316,12 +316,11 @@ def png_header(path: Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding it."""
     if path.exists() and not path.is_file():  # opening a FIFO named like a query waited forever (validate hung)
         raise DatasetError("not a regular file (a folder, a FIFO or a device), not a PNG", file=path)
-    with open(path, "rb") as f:
-        head = f.read(26)
-    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
-        raise DatasetError(f"not a PNG file ({len(head)} bytes read)" if len(head) < 26 else "not a PNG file",
-                           file=path)
-    return (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), head[24], head[25])
+    ihdr = png_ihdr(path)
+    if ihdr is None:
+        size = path.stat().st_size
+        raise DatasetError(f"not a PNG file ({size} bytes read)" if size < 26 else "not a PNG file", file=path)
+    return ihdr
 
 
 def _header_allows_outside(path: Path) -> bool:
@@ -637,9 +636,9 @@ class Dataset:
         if not png.is_file():
             raise DatasetError(f"map raster not found: {png}", file=png)
         w, h, depth, color = png_header(png)
-        if depth != 8 or color != 0:
-            raise DatasetError(f"must be a single-channel 8-bit PNG bitmask, got {_PNG_COLOR.get(color, color)} "
-                               f"at {depth} bit", file=png)
+        problem = bitmask_header_problem(depth, color)
+        if problem:
+            raise DatasetError(problem, file=png)
         if (h, w) != frame.shape:
             raise DatasetError(f"raster is {w} x {h} px but its sidecar bounds at {frame.resolution} m/px "
                                f"need {frame.shape[1]} x {frame.shape[0]} ({png.with_suffix('.json').name})",

@@ -281,14 +281,12 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
     where = dict(file=file_for_errors or path, line=line, key=key)
     if not path.is_file():
         raise InputError(f"raster file not found: {path}", **where)
-    ihdr = _png_ihdr(path)
+    ihdr = png_ihdr(path)
     if ihdr is not None:
-        h, w, depth, color = ihdr
-        # the decoder scales a 1/2/4-bit grey value up to 8 bits (4-bit 1 -> 17 = bits 0 and 4: drivable_area
-        # read as drivable_area + carpark_area, silently) and turns a palette into colour: the header decides
-        if depth != 8 or color != 0:
-            raise InputError(f"{path} must be a single-channel 8-bit PNG bitmask, got "
-                             f"{_PNG_COLOR.get(color, f'colour type {color}')} at {depth} bit", **where)
+        w, h, depth, color = ihdr
+        problem = bitmask_header_problem(depth, color)
+        if problem:
+            raise InputError(f"{path} {problem}", **where)
         check_raster_size((h, w), n_classes + 1, 1.0, what=f"bitmask {path}", **where)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -301,16 +299,28 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
     return decode_bitmask(img, n_classes)
 
 
-_PNG_COLOR = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
+#: PNG colour types by number (the IHDR chunk's byte 25)
+PNG_COLOR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
 
 
-def _png_ihdr(path: Path) -> tuple[int, int, int, int] | None:
-    """(H, W, bit depth, colour type) from a PNG's IHDR chunk without decoding it (None when not a PNG)."""
+def png_ihdr(path: str | Path) -> tuple[int, int, int, int] | None:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk without decoding it; None when the
+    file does not start as a PNG."""
     with open(path, "rb") as f:
         head = f.read(26)
     if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
         return None
-    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big"), head[24], head[25]
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), head[24], head[25]
+
+
+def bitmask_header_problem(depth: int, color: int) -> str | None:
+    """Why a PNG of this bit depth and colour type cannot hold a bitmask (None: it can). The decoder scales
+    a 1/2/4-bit grey value up to 8 bits (4-bit 1 -> 17 = bits 0 and 4) and turns a palette into colour, so
+    the header decides, not the decoded pixels."""
+    if depth == 8 and color == 0:
+        return None
+    return (f"must be a single-channel 8-bit PNG bitmask, got "
+            f"{PNG_COLOR_TYPES.get(color, f'colour type {color}')} at {depth} bit")
 
 
 def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
