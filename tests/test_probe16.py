@@ -507,12 +507,13 @@ def test_a_camera_image_with_an_exif_orientation_is_refused_not_turned_silently(
     PIL.fromarray(a).save(tmp_path / "plain.jpg")
     assert read_image(tmp_path / "plain.jpg").shape == (100, 200, 3)
     # a big-endian (Motorola) EXIF block, as many cameras write it
-    from bevclassic.camera.rig import _exif_orientation
+    from bevclassic.camera.rig import _image_header
 
     tiff = b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01" + b"\x01\x12\x00\x03\x00\x00\x00\x01\x00\x08\x00\x00"
     app1 = b"Exif\x00\x00" + tiff + b"\x00\x00\x00\x00"
-    head = b"\xff\xd8\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + b"\xff\xc0\x00\x11"
-    assert _exif_orientation(head) == 8
+    sof = b"\xff\xc0\x00\x11\x08" + (100).to_bytes(2, "big") + (200).to_bytes(2, "big")
+    (tmp_path / "mm.jpg").write_bytes(b"\xff\xd8\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + sof)
+    assert _image_header(tmp_path / "mm.jpg") == ((200, 100), 8)
 
 
 def test_a_camera_whose_principal_point_lies_outside_its_image_is_refused(tmp_path):
@@ -539,7 +540,7 @@ def test_validate_takes_a_camera_size_from_images_without_a_readable_header_and_
     # against a made-up 1600 x 900; a camera cut to its lower half (cy 41.5 of 450) was refused as "another size"
     import cv2
 
-    from bevclassic.camera.rig import _image_size, cameras_from_sensors
+    from bevclassic.camera.rig import _image_header, cameras_from_sensors
 
     K = [[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]
     T = [[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]]
@@ -547,7 +548,7 @@ def test_validate_takes_a_camera_size_from_images_without_a_readable_header_and_
     jpg = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
     pad = b"\xff\xfe" + (0xFFF0).to_bytes(2, "big") + bytes(0xFFEE)  # a 64 KiB comment segment
     (tmp_path / "padded.jpg").write_bytes(jpg[:2] + pad + jpg[2:])
-    assert _image_size(tmp_path / "padded.jpg") == (640, 480)
+    assert _image_header(tmp_path / "padded.jpg") == ((640, 480), None)
     for name in ("a.bmp", "padded.jpg"):
         sensors = {"cameras": [{"name": "c", "image": name, "K": K, "T_ego_cam": T}]}
         (cam, img), = cameras_from_sensors(sensors, tmp_path, load_images=False)  # validate's deep pass

@@ -137,51 +137,49 @@ class Camera:
                       (int(round(w * factor)), int(round(h * factor))))
 
 
-def _image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's or JPEG's header, without decoding it; None for other files. A JPEG's
-    segments are skipped by their lengths, so a large EXIF, ICC or XMP block before the frame costs nothing."""
-    with open(path, "rb") as f:
-        head = f.read(24)
-        if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
-            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        if head[:2] != b"\xff\xd8":
-            return None
-        at = 2
-        while True:  # JPEG segments up to the frame header (SOF0-15 but DHT, JPG, DAC)
-            f.seek(at)
-            seg = f.read(9)
-            if len(seg) < 4 or seg[0] != 0xFF:
-                return None
-            marker, size = seg[1], int.from_bytes(seg[2:4], "big")
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                return (int.from_bytes(seg[7:9], "big"), int.from_bytes(seg[5:7], "big")) if len(seg) == 9 else None
-            at += 2 + size
-
-
 #: EXIF orientation values (tag 0x0112) -> what a viewer does to the stored pixels
 _ORIENTATION = {2: "mirror", 3: "turn 180 degrees", 4: "mirror upside down", 5: "mirror and turn 90 degrees",
                 6: "turn 90 degrees clockwise", 7: "mirror and turn 270 degrees", 8: "turn 90 degrees anticlockwise"}
 
 
-def _exif_orientation(head: bytes) -> int | None:
-    """The EXIF orientation (0x0112) of a JPEG from its first bytes (APP1 sits before the frame), or None."""
-    i = 2
-    while i + 4 <= len(head) and head[i] == 0xFF:
-        marker, size = head[i + 1], int.from_bytes(head[i + 2:i + 4], "big")
-        if marker == 0xE1 and head[i + 4:i + 10] == b"Exif\0\0":
-            t = head[i + 10:i + 2 + size]  # the TIFF block: byte order, magic, offset of IFD0
-            order = {b"II": "little", b"MM": "big"}.get(t[:2])
-            if order is None or len(t) < 8:
-                return None
-            ifd = int.from_bytes(t[4:8], order)
-            n = int.from_bytes(t[ifd:ifd + 2], order) if ifd + 2 <= len(t) else 0
-            for e in range(ifd + 2, min(ifd + 2 + 12 * n, len(t) - 11), 12):
-                if int.from_bytes(t[e:e + 2], order) == 0x0112:
-                    return int.from_bytes(t[e + 8:e + 10], order)
-            return None
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # the frame: no APP1 after it
-            return None
-        i += 2 + size
+def _image_header(path: Path) -> tuple[tuple[int, int] | None, int | None]:
+    """((width, height), EXIF orientation) from a PNG's or JPEG's header without decoding it; None for
+    what the header does not say (a size: not a PNG / JPEG). A JPEG's segments are skipped by their
+    lengths up to the frame header, so a large EXIF, ICC or XMP block before it costs nothing."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+        if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
+            return (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")), None
+        if head[:2] != b"\xff\xd8":
+            return None, None
+        at, orientation = 2, None
+        while True:
+            f.seek(at)
+            seg = f.read(9)
+            if len(seg) < 4 or seg[0] != 0xFF:
+                return None, orientation
+            marker, size = seg[1], int.from_bytes(seg[2:4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOF0-15 but DHT, JPG, DAC
+                wh = (int.from_bytes(seg[7:9], "big"), int.from_bytes(seg[5:7], "big")) if len(seg) == 9 else None
+                return wh, orientation
+            if marker == 0xE1 and orientation is None:  # APP1: EXIF sits before the frame
+                f.seek(at + 4)
+                body = f.read(max(0, size - 2))
+                if body[:6] == b"Exif\0\0":
+                    orientation = _tiff_orientation(body[6:])
+            at += 2 + size
+
+
+def _tiff_orientation(t: bytes) -> int | None:
+    """The orientation tag (0x0112) of an EXIF TIFF block (byte order, magic, offset of IFD0), or None."""
+    order = {b"II": "little", b"MM": "big"}.get(t[:2])
+    if order is None or len(t) < 8:
+        return None
+    ifd = int.from_bytes(t[4:8], order)
+    n = int.from_bytes(t[ifd:ifd + 2], order) if ifd + 2 <= len(t) else 0
+    for e in range(ifd + 2, min(ifd + 2 + 12 * n, len(t) - 11), 12):
+        if int.from_bytes(t[e:e + 2], order) == 0x0112:
+            return int.from_bytes(t[e + 8:e + 10], order)
     return None
 
 
@@ -201,12 +199,9 @@ def _checked_header(path: Path, where: dict) -> tuple[int, int] | None:
 
     if not path.is_file():
         raise InputError(f"image file not found: {path}", **where)
-    size = _image_size(path)
+    size, orientation = _image_header(path)
     if size is not None:  # BGR decode and the RGB copy: 6 bytes a pixel
         check_raster_size((size[1], size[0]), 3, 2.0, what=f"camera image {path.name}", **where)
-    with open(path, "rb") as f:
-        head = f.read(1 << 16)
-    orientation = _exif_orientation(head) if head[:2] == b"\xff\xd8" else None
     if orientation in _ORIENTATION:
         # OpenCV turns the pixels as the tag says (a 1600 x 900 image read as 900 x 1600), while K and T_ego_cam
         # describe one pixel grid: which one is the user's to say, not ours to guess
