@@ -6,6 +6,7 @@ import json
 import math
 import os
 import socket
+import stat
 import sys
 import tempfile
 import time
@@ -291,8 +292,6 @@ class FolderLock:
 
     def __init__(self, folder: str | Path, *, name: str = LOCK_FILE):
         import fcntl
-
-        import stat
 
         self.path = Path(folder) / name
         self.took_over: dict | None = None
