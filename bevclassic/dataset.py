@@ -304,14 +304,6 @@ def _check_sensors(s, *, file, line):
 
 #: the largest first map whose class bits :meth:`Dataset.preflight` decodes (transient, ~7 B/px)
 PREFLIGHT_MAP_PX = 16_000_000
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def _is_png(path: Path) -> bool:
-    with open(path, "rb") as f:
-        return f.read(8) == _PNG_SIGNATURE
-
-
 def png_header(path: Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding it."""
     if path.exists() and not path.is_file():  # opening a FIFO named like a query waited forever (validate hung)
@@ -579,8 +571,9 @@ class Dataset:
             import cv2
 
             vp = self.resolve(valid_rel, key=key + "_valid", line=sample.line)
-            if vp.is_file() and _is_png(vp):
-                w, h = png_header(vp)[:2]  # the size before decoding (a 30000 x 30000 mask: 900 MB)
+            ihdr = png_ihdr(vp) if vp.is_file() else None
+            if ihdr is not None:
+                w, h = ihdr[:2]  # the size before decoding (a 30000 x 30000 mask: 900 MB)
                 if (h, w) != frame.shape:
                     raise DatasetError(f"validity mask shape {(h, w)} != query shape {frame.shape}",
                                        file=samples_path, line=sample.line, key=key + "_valid")

@@ -146,11 +146,13 @@ def _image_header(path: Path) -> tuple[tuple[int, int] | None, int | None]:
     """((width, height), EXIF orientation) from a PNG's or JPEG's header without decoding it; None for
     what the header does not say (a size: not a PNG / JPEG). A JPEG's segments are skipped by their
     lengths up to the frame header, so a large EXIF, ICC or XMP block before it costs nothing."""
+    from ..raster import png_ihdr
+
+    ihdr = png_ihdr(path)
+    if ihdr is not None:
+        return ihdr[:2], None
     with open(path, "rb") as f:
-        head = f.read(24)
-        if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
-            return (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")), None
-        if head[:2] != b"\xff\xd8":
+        if f.read(2) != b"\xff\xd8":
             return None, None
         at, orientation = 2, None
         while True:
