@@ -165,8 +165,9 @@ def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{option} must be a folder, but this is a file", file=path)
-    if dangling_link(path):  # was: "File exists: PATH" from mkdir, after the work before it
-        raise InputError(f"{option} cannot be created: {dangling_link(path)}", file=path)
+    dangling = dangling_link(path)
+    if dangling:  # mkdir would say only "File exists: PATH", after the work before it
+        raise InputError(f"{option} cannot be created: {dangling}", file=path)
     base = nearest_existing(path)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
@@ -234,8 +235,9 @@ def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
         raise InputError(f"{option} must be a file path, but this is a folder", file=path)
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"{option} cannot be written: permission denied", file=path)
-    if dangling_link(path.parent):
-        raise InputError(f"{option} cannot be created: {dangling_link(path.parent)}", file=path)
+    dangling = dangling_link(path.parent)
+    if dangling:
+        raise InputError(f"{option} cannot be created: {dangling}", file=path)
     base = nearest_existing(path.parent)
     if not base.is_dir():
         raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)

@@ -77,9 +77,9 @@ def run(args) -> int:
             return 2
         from .._io import dangling_link
 
-        if dangling_link(folder):  # was "File exists: FOLDER" from the save, after the build
-            print(f"bevclassic index: error: the index folder cannot be created: {dangling_link(folder)}",
-                  file=sys.stderr)
+        dangling = dangling_link(folder)
+        if dangling:  # the save would say only "File exists: FOLDER", after the build
+            print(f"bevclassic index: error: the index folder cannot be created: {dangling}", file=sys.stderr)
             return 2
         jobs = [(m, ds.path(m), MI.cache_file(folder, m, MI.index_key(ds.path(m), ds.classes, retriever)))
                 for m in dict.fromkeys(s.map for s in ds)]

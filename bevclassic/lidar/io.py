@@ -650,7 +650,8 @@ def _read_feather(path: Path, fmt: str):
     if rows is not None:
         _check_points(rows, path, "rows")
     table = feather.read_table(str(path))
-    _check_points(table.num_rows, path, "rows")  # before the numpy copies (float64: 3 x 8 bytes a point)
+    if rows is None:  # before the numpy copies (float64: 3 x 8 bytes a point)
+        _check_points(table.num_rows, path, "rows")
     cols = set(table.column_names)
     missing = [c for c in ("x", "y", "z") if c not in cols]
     if missing:
