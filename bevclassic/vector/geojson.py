@@ -215,8 +215,9 @@ def _projector(d, items, path, wgs84):
                              f"longitude/latitude", file=path, key="crs")
         else:
             unit = crs.axis_info[0]
-            if abs(unit.unit_conversion_factor - 1.0) > 1e-12:  # a State Plane zone in US survey feet
-                return _scaled(unit.unit_conversion_factor), (
+            f = unit.unit_conversion_factor
+            if abs(f - 1.0) > 1e-12:  # a State Plane zone in US survey feet
+                return _nested(lambda c: [float(v) * f for v in c[:2]], f"x{f:.10g}", None), (
                     f"crs {crs_name}: coordinates in {unit.unit_name} scaled to metres "
                     f"(x {unit.unit_conversion_factor:.10g})")
             wgs84, how = False, f"crs {crs_name}: coordinates read as metres as given"
@@ -235,24 +236,18 @@ def _projector(d, items, path, wgs84):
     proj = projection_for(a[:, 1], a[:, 0])
     # one vectorized pyproj call for every point of the file, looked up per vertex
     table = dict(zip(map(tuple, np.asarray(pts, float)[:, :2].tolist()), proj.forward(a[:, 1], a[:, 0]).tolist()))
+    return _nested(lambda c: table[(float(c[0]), float(c[1]))], proj.name, proj), how
 
+
+def _nested(point, name: str, projection):
+    """A projector of GeoJSON's nested coordinate lists: ``point(position) -> [x, y]`` applied to every
+    position, with its ``name`` and ``projection`` (None: no geodetic projection) for the map's frame."""
     def project(c):
         if c and isinstance(c[0], (int, float)):
-            return table[(float(c[0]), float(c[1]))]
+            return point(c)
         return [project(x) for x in c]
-    project.name = proj.name
-    project.projection = proj
-    return project, how
-
-
-def _scaled(factor: float):
-    """Nested coordinate lists multiplied by ``factor`` (metres per unit of a projected CRS)."""
-    def project(c):
-        if c and isinstance(c[0], (int, float)):
-            return [float(v) * factor for v in c[:2]]
-        return [project(x) for x in c]
-    project.name = f"x{factor:.10g}"
-    project.projection = None
+    project.name = name
+    project.projection = projection
     return project
 
 
