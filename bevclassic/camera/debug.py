@@ -78,16 +78,10 @@ PANEL_SIZE_RANGE = (32, 2048)
 
 
 def _panel_size(text: str) -> int:
-    import argparse
+    from ..cli import whole_number
 
     lo, hi = PANEL_SIZE_RANGE
-    try:
-        n = int(text)
-    except ValueError:
-        n = None
-    if n is None or not lo <= n <= hi:
-        raise argparse.ArgumentTypeError(f"expected a whole number of pixels in [{lo}, {hi}], got {text!r}")
-    return n
+    return whole_number(text, f"a whole number of pixels in [{lo}, {hi}]", lo=lo, hi=hi)
 
 
 def bev_arguments(parser) -> None:

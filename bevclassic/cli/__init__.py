@@ -39,20 +39,21 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 def positive_int(text: str) -> int:
     """argparse type: a whole number >= 1 (counts of samples, frames)."""
-    return _whole(text, 1, "a positive integer")
+    return whole_number(text, "a positive integer", lo=1)
 
 
 def non_negative_int(text: str) -> int:
     """argparse type: a whole number >= 0 (seeds, history lengths)."""
-    return _whole(text, 0, "a non-negative integer")
+    return whole_number(text, "a non-negative integer", lo=0)
 
 
-def _whole(text: str, lo: int, what: str) -> int:
+def whole_number(text: str, what: str, *, lo: int, hi: int | None = None) -> int:
+    """argparse type body: ``text`` as a whole number in [lo, hi], else "expected WHAT, got TEXT"."""
     try:
         v = int(text)
     except ValueError:
         v = None
-    if v is None or v < lo:
+    if v is None or v < lo or (hi is not None and v > hi):
         raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return v
 
