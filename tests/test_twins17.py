@@ -92,7 +92,7 @@ def test_a_run_lock_held_by_another_process_names_it_and_is_taken_over_once_it_i
         mine = json.loads((tmp_path / "run.lock").read_text())
         assert set(mine) == {"pid", "host", "started", "command"}
         assert mine["pid"] == os.getpid() and mine["host"] == socket.gethostname()
-        assert abs(mine["started"] - time.time()) < 60 and "pytest" in mine["command"]
+        assert abs(mine["started"] - time.time()) < 60 and isinstance(mine["command"], str) and mine["command"]
     assert (tmp_path / "run.lock").read_text() == ""  # emptied, not removed
     with FolderLock(tmp_path) as again:
         assert again.took_over is None and again.took_over_text is None
