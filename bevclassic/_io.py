@@ -1,5 +1,6 @@
 """File handling written once: JSON reading with located errors, atomic rewrites,
-output-path checks for the commands, and the lock that keeps one writer per folder."""
+output-path checks for the commands, and file locks: the one that keeps one writer per folder, and
+the primitive the map-index cache's locks are taken with."""
 from __future__ import annotations
 
 import json
@@ -16,7 +17,7 @@ from typing import Any, Sequence
 from .errors import BevError, InputError
 
 __all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
-           "FolderLock", "FolderLockedError", "LOCK_FILE"]
+           "FolderLock", "FolderLockedError", "LOCK_FILE", "open_lock", "take_lock"]
 
 
 def _json_int(text: str) -> int | float:
@@ -245,7 +246,7 @@ def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
     return path
 
 
-# --- one writer per folder --------------------------------------------------------------------
+# --- file locks: one writer per folder, and the index cache's locks (mapindex.index_lock) ----------
 LOCK_FILE = "run.lock"
 
 
@@ -278,6 +279,45 @@ def _command_line() -> str:
     return " ".join([sys.executable] + sys.argv)[:2000]
 
 
+def open_lock(path: str | Path, *, what: str, mode: int = 0o644, read: bool = True,
+              through_links: bool = False) -> int:
+    """A file descriptor on the lock file ``path``, created (``mode`` less the umask) if missing, for
+    :func:`take_lock`. Opened without blocking and only as a regular file: a FIFO named like a lock made
+    ``open`` wait for a reader forever (``index --prune`` hung). ``read``: opened for reading too (a lock
+    that records its holder), else write-only. Never through a symbolic link unless ``through_links``
+    (a lock file that is written and emptied, linked to a user's file, emptied that file).
+
+    Raises :class:`InputError` naming the file for a link or for anything but a regular file there
+    (``what`` says whose lock it is: "a run folder's lock"), OSError when it cannot be opened."""
+    path = Path(path)
+    flags = ((os.O_RDWR if read else os.O_WRONLY | os.O_APPEND) | os.O_CREAT | getattr(os, "O_NONBLOCK", 0)
+             | (0 if through_links else getattr(os, "O_NOFOLLOW", 0)))
+    try:
+        fd = os.open(path, flags, mode)
+    except OSError:
+        if not through_links and path.is_symlink():
+            raise InputError(f"is a symbolic link (to {os.readlink(path)}); {what} is a plain file: remove the link",
+                             file=path) from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise InputError(f"is not a regular file (a FIFO or a device); {what} is a plain file: remove it", file=path)
+    return fd
+
+
+def take_lock(fd, *, exclusive: bool = True, wait: bool = False) -> bool:
+    """``flock`` the open lock file ``fd`` (a descriptor or a file object): True once taken, False when
+    another open file holds it (only without ``wait``). The kernel drops a flock when the process holding
+    it dies, however it dies: a lock that can be taken belongs to no live process."""
+    import fcntl
+
+    try:
+        fcntl.flock(fd, (fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH) | (0 if wait else fcntl.LOCK_NB))
+    except BlockingIOError:
+        return False
+    return True
+
+
 class FolderLock:
     """An exclusive ``fcntl.flock`` on ``FOLDER/run.lock``, held while the object is open.
 
@@ -293,37 +333,23 @@ class FolderLock:
     """
 
     def __init__(self, folder: str | Path, *, name: str = LOCK_FILE):
-        import fcntl
+        import fcntl  # noqa: F401  (before the file is made: where there is no flock there is no lock)
 
         self.path = Path(folder) / name
         self.took_over: dict | None = None
-        # never through a link, never a FIFO: the lock file is written and emptied, so a run.lock linked to
-        # a user's file (cp -rs of a run folder) emptied that file, and one linked to /nowhere created it
-        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+        self._fd: int | None = open_lock(self.path, what="a run folder's lock")
         try:
-            self._fd: int | None = os.open(self.path, flags, 0o644)
-        except OSError:
-            if self.path.is_symlink():
-                raise InputError(f"is a symbolic link (to {os.readlink(self.path)}); a run folder's lock is a "
-                                 f"plain file: remove the link", file=self.path) from None
-            raise
-        if not stat.S_ISREG(os.fstat(self._fd).st_mode):
-            os.close(self._fd)
-            self._fd = None
-            raise InputError("is not a regular file (a FIFO or a device); a run folder's lock is a plain file: "
-                             "remove it", file=self.path)
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = self._read()
-            os.close(self._fd)
-            self._fd = None
-            raise FolderLockedError(f"{self.path.parent} is in use by another run ({_describe(holder)}); "
-                                    f"wait for it to finish or use another folder", holder) from None
+            taken = take_lock(self._fd)
         except BaseException:
             os.close(self._fd)
             self._fd = None
             raise
+        if not taken:
+            holder = self._read()
+            os.close(self._fd)
+            self._fd = None
+            raise FolderLockedError(f"{self.path.parent} is in use by another run ({_describe(holder)}); "
+                                    f"wait for it to finish or use another folder", holder)
         old = self._read()
         if old:
             self.took_over = old

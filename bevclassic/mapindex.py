@@ -31,6 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ._io import open_lock, take_lock
 from .errors import InputError
 from .limits import Limit
 from .raster import MapRaster
@@ -296,17 +297,11 @@ def cache_entries(folder: str | Path) -> list[tuple[Path, int, float]]:
 
 
 def _open_lock(path: Path):
-    """The lock file at ``path`` opened for appending (created if missing). Anything but a regular
-    file there raises OSError: opening a FIFO named like a lock for writing waited for a reader
-    forever (``index --prune`` hung, and so would every save that prunes)."""
-    import stat
-
-    # mode 0o666 less the umask, as open(path, "a") gave: other users of a shared cache take the lock too
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NONBLOCK", 0), 0o666)
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise OSError(f"{path} is not a regular file")
-    return os.fdopen(fd, "a")
+    """The lock file at ``path`` as a file object (:func:`bevclassic._io.open_lock`: created if missing,
+    never a FIFO or anything but a regular file, which raises InputError). Write-only, created 0o666
+    less the umask (as ``open(path, "a")`` gave: other users of a shared cache take the lock too), and
+    through a link: the file is never written."""
+    return os.fdopen(open_lock(path, what="an index file's lock", mode=0o666, read=False, through_links=True), "a")
 
 
 def prune_cache(folder: str | Path, *, keep=(), max_bytes: float | None = None) -> list[Path]:
@@ -508,20 +503,17 @@ class index_lock:
 
     def __enter__(self):
         try:
-            import fcntl
+            import fcntl  # noqa: F401
         except ImportError:  # no file locks here (Windows): the caller goes ahead as if it held it
             self.held = True
             return self
-        mode = (fcntl.LOCK_EX if self.exclusive else fcntl.LOCK_SH) | (0 if self.wait else fcntl.LOCK_NB)
         try:
             if self.wait and self.exclusive:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
             while True:
                 self.fh = _open_lock(self.path)
-                try:
-                    fcntl.flock(self.fh, mode)
-                except BlockingIOError:  # without wait: another process holds it
-                    break
+                if not take_lock(self.fh, exclusive=self.exclusive, wait=self.wait):
+                    break  # without wait: another process holds it
                 try:
                     if os.fstat(self.fh.fileno()).st_ino == os.stat(self.path).st_ino:
                         self.held = True
@@ -531,7 +523,7 @@ class index_lock:
                 if not self.wait:
                     break
                 self.fh.close()
-        except OSError:  # the folder cannot be written, or a FIFO / folder named like the lock
+        except (OSError, InputError):  # the folder cannot be written, or a FIFO / folder named like the lock
             pass
         if self.fh is not None:
             self.fh.close()
