@@ -166,14 +166,21 @@ def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{option} must be a folder, but this is a file", file=path)
-    dangling = dangling_link(path)
-    if dangling:  # mkdir would say only "File exists: PATH", after the work before it
-        raise InputError(f"{option} cannot be created: {dangling}", file=path)
-    base = nearest_existing(path)
-    if not base.is_dir():
-        raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
-    _probe_writable(base, option=option, target=path)
+    _check_creatable(path, option=option, target=path)
     return path
+
+
+def _check_creatable(where: Path, *, option: str, target: Path) -> None:
+    """That the folder ``where`` exists and can be written in, or can be created in a writable one:
+    no dangling symlink on the way, its nearest existing parent a folder. Raises :class:`InputError`
+    naming ``target`` (the output path ``option`` gave)."""
+    dangling = dangling_link(where)
+    if dangling:  # mkdir would say only "File exists: PATH", after the work before it
+        raise InputError(f"{option} cannot be created: {dangling}", file=target)
+    base = nearest_existing(where)
+    if not base.is_dir():
+        raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=target)
+    _probe_writable(base, option=option, target=target)
 
 
 def listing(names: Sequence[str], most: int = 5) -> str:
@@ -236,13 +243,7 @@ def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
         raise InputError(f"{option} must be a file path, but this is a folder", file=path)
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"{option} cannot be written: permission denied", file=path)
-    dangling = dangling_link(path.parent)
-    if dangling:
-        raise InputError(f"{option} cannot be created: {dangling}", file=path)
-    base = nearest_existing(path.parent)
-    if not base.is_dir():
-        raise InputError(f"{option} cannot be created: {base} is a file, not a folder", file=path)
-    _probe_writable(base, option=option, target=path)
+    _check_creatable(path.parent, option=option, target=path)
     return path
 
 

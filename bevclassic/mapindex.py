@@ -38,7 +38,7 @@ from .raster import MapRaster
 
 __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "load_index", "build_index",
            "cache_dir", "MapIndexStore", "prune_cache", "cache_entries", "cache_max_bytes", "CACHE_MAX_ENV",
-           "DEFAULT_CACHE_MAX_GB", "touch", "index_lock"]
+           "DEFAULT_CACHE_MAX_GB", "touch", "index_lock", "read_index", "build_and_save"]
 
 #: bump whenever the arrays an index holds, or how they are computed, change
 INDEX_VERSION = 4
@@ -137,6 +137,12 @@ def save_index(path: str | Path, index, key: str) -> Path:
     return path
 
 
+def _read_meta(z: zipfile.ZipFile):
+    """The metadata :func:`save_index` wrote into the open index ``z`` (JSON in its ``__meta__`` member);
+    KeyError, ValueError or EOFError when the file is not one, or torn."""
+    return json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+
+
 def is_index_file(path: str | Path) -> bool:
     """True when ``path`` starts as :func:`save_index` writes (a zip whose first member is
     ``__meta__.npy``), even if stale or torn: such a file may be replaced, any other is not ours."""
@@ -160,7 +166,7 @@ def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: boo
         raise InputError("map index file not found", file=path)
     try:
         with zipfile.ZipFile(path) as z:
-            meta = json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+            meta = _read_meta(z)
             infos = {i.filename[:-4]: i for i in z.infolist() if i.filename.endswith(".npy")}
             if meta.get("format") != _FORMAT:
                 raise InputError("not a bevclassic map index", file=path, key="format")
@@ -271,7 +277,7 @@ def _cached_index(path: Path) -> bool:
         return False
     try:
         with zipfile.ZipFile(path) as z:
-            meta = json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+            meta = _read_meta(z)
     except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError):
         return True
     return isinstance(meta, dict) and meta.get("format") == _FORMAT
@@ -445,15 +451,10 @@ class MapIndexStore:
         path = cache_file(folder, map_rel, key)
         index = None
         if path.is_file():
-            # shared: a pruner in another process does not remove the file while it is read (once
-            # read, its arrays are mapped and its removal harmless)
-            with index_lock(path, exclusive=False):
-                try:
-                    index, _ = load_index(path, _index_class(retriever), key=key)
-                    self.last = "loaded"
-                    touch(path)  # used: the last file prune_cache removes
-                except InputError:
-                    index = None  # stale or corrupt: rebuilt and replaced below
+            try:
+                index, self.last = read_index(path, retriever, key), "loaded"
+            except InputError:
+                index = None  # stale or corrupt: rebuilt and replaced below
         built = None
         if index is None and one_sample_map(self._uses(dataset), map_rel):
             # a crop per sample (the nuScenes builder's default): each map is indexed once per run and
@@ -465,24 +466,64 @@ class MapIndexStore:
             if built.nbytes <= UNSAVED_MAX_BYTES:
                 index, self.last = built, "built-unsaved"
         if index is None:
-            with index_lock(path):
-                try:  # another process may have built it while this one waited
-                    index, _ = load_index(path, _index_class(retriever), key=key)
-                    self.last = "loaded"
-                    touch(path)
-                except InputError:
-                    index = built if built is not None else build_index(retriever, dataset.load_map(map_rel, sample=sample))
-                    try:
-                        save_index(path, index, key)
-                        index, _ = load_index(path, _index_class(retriever), key=key)  # mmap: pages shared
-                        self.last = "built"
-                    except OSError:
-                        self.last = "built-unsaved"
-                    else:
-                        prune_cache(folder, keep=(path,), max_bytes=cap)
+            index, self.last = build_and_save(path, retriever, key, lambda: dataset.load_map(map_rel, sample=sample),
+                                              built=built, unsaved_ok=True)
+            if self.last == "built":
+                prune_cache(folder, keep=(path,), max_bytes=cap)
         self.key, self.index = key, index
         self.build_s = time.perf_counter() - t0
         return index
+
+
+def read_index(path: str | Path, retriever, key: str, *, cached: bool = True):
+    """The valid index of ``retriever`` at ``path`` (:func:`load_index` with ``key``: InputError when it
+    is missing, stale, corrupt or not an index). A file of the cache (``cached``) is read under its shared
+    lock, so that a pruner in another process does not remove it midway (once read, its arrays are mapped
+    and its removal harmless), and touched (used: the last file :func:`prune_cache` removes); a file the
+    user named is neither locked nor touched."""
+    path = Path(path)
+    if not cached:
+        return load_index(path, _index_class(retriever), key=key)[0]
+    with index_lock(path, exclusive=False):
+        index, _ = load_index(path, _index_class(retriever), key=key)
+        touch(path)
+    return index
+
+
+def build_and_save(path: str | Path, retriever, key: str, load_map, *, cached: bool = True, force: bool = False,
+                   built=None, unsaved_ok: bool = False):
+    """Build the index of ``retriever`` for the map ``load_map()`` gives (or take ``built``), save it at
+    ``path`` and return it read back (memory-mapped: processes that load one file share its pages), with
+    what happened: ``(index, "built")``.
+
+    A file of the cache (``cached``) is built under its exclusive lock (the lock a loader and a pruner
+    elsewhere respect) and, unless ``force``, first loaded if valid: another process may have built it
+    while this one waited (``(index, "loaded")``). A file the user named is built without a lock.
+    A save that fails raises its OSError, or with ``unsaved_ok`` gives ``(index, "built-unsaved")``."""
+    path = Path(path)
+    if not cached:
+        return _build_and_save(path, retriever, key, load_map, built, unsaved_ok)
+    with index_lock(path):
+        if not force:
+            try:
+                index, _ = load_index(path, _index_class(retriever), key=key)
+            except InputError:
+                pass  # missing, stale or corrupt: built and replaced
+            else:
+                touch(path)
+                return index, "loaded"
+        return _build_and_save(path, retriever, key, load_map, built, unsaved_ok)
+
+
+def _build_and_save(path: Path, retriever, key: str, load_map, built, unsaved_ok: bool):
+    index = built if built is not None else build_index(retriever, load_map())
+    try:
+        save_index(path, index, key)
+    except OSError:
+        if not unsaved_ok:
+            raise
+        return index, "built-unsaved"
+    return load_index(path, _index_class(retriever), key=key)[0], "built"
 
 
 class index_lock:

@@ -81,11 +81,10 @@ def run(args) -> int:
         if dangling:  # the save would say only "File exists: FOLDER", after the build
             print(f"bevclassic index: error: the index folder cannot be created: {dangling}", file=sys.stderr)
             return 2
-        jobs = [(m, ds.path(m), MI.cache_file(folder, m, MI.index_key(ds.path(m), ds.classes, retriever)))
-                for m in dict.fromkeys(s.map for s in ds)]
+        keys = {m: MI.index_key(ds.path(m), ds.classes, retriever) for m in dict.fromkeys(s.map for s in ds)}
+        jobs = [(m, MI.cache_file(folder, m, key), key) for m, key in keys.items()]
         load = lambda m: ds.load_map(m)  # noqa: E731
-        classes = ds.classes
-        cached = tuple(out for _, _, out in jobs)  # this run's files: kept by the pruning
+        cached = tuple(out for _, out, _ in jobs)  # this run's files: kept by the pruning
     elif target.suffix.lower() == ".png":
         if not args.out:
             print("bevclassic index: error: --out FILE is required for a single map", file=sys.stderr)
@@ -103,20 +102,16 @@ def run(args) -> int:
             return 2
         from ..raster import CLASSES
 
-        classes = CLASSES
-        jobs = [(target.name, target, Path(args.out))]
-        load = lambda m: _load_map_png(target, classes)  # noqa: E731
+        jobs = [(target.name, Path(args.out), MI.index_key(target, CLASSES, retriever))]
+        load = lambda m: _load_map_png(target, CLASSES)  # noqa: E731
         cached = None  # a file of the user's choosing: no cache folder, nothing pruned
     else:
         print(f"bevclassic index: error: {target} is neither a dataset folder nor a .png map", file=sys.stderr)
         return 2
-    for name, png, out in jobs:
-        key = MI.index_key(png, classes, retriever)
+    for name, out, key in jobs:
         if not args.force and out.is_file():
             try:
-                MI.load_index(out, retriever.map_index_class, key=key)
-                if cached is not None:
-                    MI.touch(out)  # wanted: the last to be pruned
+                MI.read_index(out, retriever, key, cached=cached is not None)  # a cache file: touched, pruned last
                 print(f"{name}: up to date  {out}")
                 continue
             except InputError as e:
@@ -126,25 +121,14 @@ def run(args) -> int:
                     return 1
                 print(f"{name}: rebuilding ({e})", file=sys.stderr)
         t0 = time.perf_counter()
-        if cached is None:
-            index = MI.build_index(retriever, load(name))
-            MI.save_index(out, index, key)
-        else:
-            # the lock an eval's MapIndexStore takes: it waits and loads this file, and pruning in
-            # another process leaves a file alone while it is built and saved
-            with MI.index_lock(out):
-                index = None
-                if not args.force:  # an eval (or another index run) may have built it while this one waited
-                    try:
-                        index, _ = MI.load_index(out, retriever.map_index_class, key=key)
-                    except InputError:
-                        index = None
-                if index is None:
-                    index = MI.build_index(retriever, load(name))
-                    MI.save_index(out, index, key)
-                else:
-                    print(f"{name}: built meanwhile by another process  {out}")
-                    continue
+        # a cache file under the lock an eval's MapIndexStore takes: it waits and loads this file, and
+        # pruning in another process leaves a file alone while it is built and saved
+        index, how = MI.build_and_save(out, retriever, key, lambda: load(name), cached=cached is not None,
+                                       force=args.force)
+        if how == "loaded":  # an eval (or another index run) built it while this one waited
+            print(f"{name}: built meanwhile by another process  {out}")
+            continue
+        if cached is not None:
             for gone in MI.prune_cache(folder, keep=cached, max_bytes=cap):
                 print(f"pruned {gone.name} (cache above {cap / 1e9:g} GB)", file=sys.stderr)
         print(f"{name}: built in {time.perf_counter() - t0:.1f} s, {index.nbytes / 1e6:.0f} MB  {out}")
