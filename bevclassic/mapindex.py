@@ -19,6 +19,7 @@ index); an index saved under a name of the user's choosing is never pruned.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -481,30 +482,25 @@ def read_index(path: str | Path, retriever, key: str, *, cached: bool = True):
     lock, so that a pruner in another process does not remove it midway (once read, its arrays are mapped
     and its removal harmless), and touched (used: the last file :func:`prune_cache` removes); a file the
     user named is neither locked nor touched."""
-    path = Path(path)
-    if not cached:
-        return load_index(path, _index_class(retriever), key=key)[0]
-    with index_lock(path, exclusive=False):
+    with index_lock(path, exclusive=False) if cached else contextlib.nullcontext():
         index, _ = load_index(path, _index_class(retriever), key=key)
-        touch(path)
+        if cached:
+            touch(path)
     return index
 
 
 def build_and_save(path: str | Path, retriever, key: str, load_map, *, cached: bool = True, force: bool = False,
                    built=None, unsaved_ok: bool = False):
     """Build the index of ``retriever`` for the map ``load_map()`` gives (or take ``built``), save it at
-    ``path`` and return it read back (memory-mapped: processes that load one file share its pages), with
+    ``path`` and return it read back (memory-mapped: processes that load one file share its pages) with
     what happened: ``(index, "built")``.
 
-    A file of the cache (``cached``) is built under its exclusive lock (the lock a loader and a pruner
+    A file of the cache (``cached``) is built under its exclusive lock (which a loader and a pruner
     elsewhere respect) and, unless ``force``, first loaded if valid: another process may have built it
-    while this one waited (``(index, "loaded")``). A file the user named is built without a lock.
+    while this one waited (``(index, "loaded")``, touched). A file the user named is built without a lock.
     A save that fails raises its OSError, or with ``unsaved_ok`` gives ``(index, "built-unsaved")``."""
-    path = Path(path)
-    if not cached:
-        return _build_and_save(path, retriever, key, load_map, built, unsaved_ok)
-    with index_lock(path):
-        if not force:
+    with index_lock(Path(path)) if cached else contextlib.nullcontext():
+        if cached and not force:
             try:
                 index, _ = load_index(path, _index_class(retriever), key=key)
             except InputError:
@@ -512,18 +508,14 @@ def build_and_save(path: str | Path, retriever, key: str, load_map, *, cached: b
             else:
                 touch(path)
                 return index, "loaded"
-        return _build_and_save(path, retriever, key, load_map, built, unsaved_ok)
-
-
-def _build_and_save(path: Path, retriever, key: str, load_map, built, unsaved_ok: bool):
-    index = built if built is not None else build_index(retriever, load_map())
-    try:
-        save_index(path, index, key)
-    except OSError:
-        if not unsaved_ok:
-            raise
-        return index, "built-unsaved"
-    return load_index(path, _index_class(retriever), key=key)[0], "built"
+        index = built if built is not None else build_index(retriever, load_map())
+        try:
+            save_index(path, index, key)
+        except OSError:
+            if not unsaved_ok:
+                raise
+            return index, "built-unsaved"
+        return load_index(path, _index_class(retriever), key=key)[0], "built"
 
 
 class index_lock:

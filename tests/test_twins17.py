@@ -20,7 +20,6 @@ from bevclassic import mapindex as MI
 from bevclassic._io import FolderLock, FolderLockedError
 from bevclassic.cli import main
 from bevclassic.dataset import Dataset, DatasetWriter, Sample
-from bevclassic.errors import InputError
 from bevclassic.geometry import EgoFrame, Pose2D
 from bevclassic.raster import render_query
 from bevclassic.retrieval.pyramid import PyramidRetriever
