@@ -19,6 +19,7 @@ index); an index saved under a name of the user's choosing is never pruned.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -31,13 +32,14 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ._io import open_lock, take_lock
 from .errors import InputError
 from .limits import Limit
 from .raster import MapRaster
 
 __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "load_index", "build_index",
            "cache_dir", "MapIndexStore", "prune_cache", "cache_entries", "cache_max_bytes", "CACHE_MAX_ENV",
-           "DEFAULT_CACHE_MAX_GB", "touch", "index_lock"]
+           "DEFAULT_CACHE_MAX_GB", "touch", "index_lock", "read_index", "build_and_save"]
 
 #: bump whenever the arrays an index holds, or how they are computed, change
 INDEX_VERSION = 4
@@ -136,6 +138,12 @@ def save_index(path: str | Path, index, key: str) -> Path:
     return path
 
 
+def _read_meta(z: zipfile.ZipFile):
+    """The metadata :func:`save_index` wrote into the open index ``z`` (JSON in its ``__meta__`` member);
+    KeyError, ValueError or EOFError when the file is not one, or torn."""
+    return json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+
+
 def is_index_file(path: str | Path) -> bool:
     """True when ``path`` starts as :func:`save_index` writes (a zip whose first member is
     ``__meta__.npy``), even if stale or torn: such a file may be replaced, any other is not ours."""
@@ -159,7 +167,7 @@ def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: boo
         raise InputError("map index file not found", file=path)
     try:
         with zipfile.ZipFile(path) as z:
-            meta = json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+            meta = _read_meta(z)
             infos = {i.filename[:-4]: i for i in z.infolist() if i.filename.endswith(".npy")}
             if meta.get("format") != _FORMAT:
                 raise InputError("not a bevclassic map index", file=path, key="format")
@@ -270,7 +278,7 @@ def _cached_index(path: Path) -> bool:
         return False
     try:
         with zipfile.ZipFile(path) as z:
-            meta = json.loads(np.load(z.open("__meta__.npy")).tobytes().decode())
+            meta = _read_meta(z)
     except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError):
         return True
     return isinstance(meta, dict) and meta.get("format") == _FORMAT
@@ -296,17 +304,11 @@ def cache_entries(folder: str | Path) -> list[tuple[Path, int, float]]:
 
 
 def _open_lock(path: Path):
-    """The lock file at ``path`` opened for appending (created if missing). Anything but a regular
-    file there raises OSError: opening a FIFO named like a lock for writing waited for a reader
-    forever (``index --prune`` hung, and so would every save that prunes)."""
-    import stat
-
-    # mode 0o666 less the umask, as open(path, "a") gave: other users of a shared cache take the lock too
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NONBLOCK", 0), 0o666)
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
-        os.close(fd)
-        raise OSError(f"{path} is not a regular file")
-    return os.fdopen(fd, "a")
+    """The lock file at ``path`` as a file object (:func:`bevclassic._io.open_lock`: created if missing,
+    never a FIFO or anything but a regular file, which raises InputError). Write-only, created 0o666
+    less the umask (as ``open(path, "a")`` gave: other users of a shared cache take the lock too), and
+    through a link: the file is never written."""
+    return os.fdopen(open_lock(path, what="an index file's lock", mode=0o666, read=False, through_links=True), "a")
 
 
 def prune_cache(folder: str | Path, *, keep=(), max_bytes: float | None = None) -> list[Path]:
@@ -450,15 +452,10 @@ class MapIndexStore:
         path = cache_file(folder, map_rel, key)
         index = None
         if path.is_file():
-            # shared: a pruner in another process does not remove the file while it is read (once
-            # read, its arrays are mapped and its removal harmless)
-            with index_lock(path, exclusive=False):
-                try:
-                    index, _ = load_index(path, _index_class(retriever), key=key)
-                    self.last = "loaded"
-                    touch(path)  # used: the last file prune_cache removes
-                except InputError:
-                    index = None  # stale or corrupt: rebuilt and replaced below
+            try:
+                index, self.last = read_index(path, retriever, key), "loaded"
+            except InputError:
+                index = None  # stale or corrupt: rebuilt and replaced below
         built = None
         if index is None and one_sample_map(self._uses(dataset), map_rel):
             # a crop per sample (the nuScenes builder's default): each map is indexed once per run and
@@ -470,24 +467,55 @@ class MapIndexStore:
             if built.nbytes <= UNSAVED_MAX_BYTES:
                 index, self.last = built, "built-unsaved"
         if index is None:
-            with index_lock(path):
-                try:  # another process may have built it while this one waited
-                    index, _ = load_index(path, _index_class(retriever), key=key)
-                    self.last = "loaded"
-                    touch(path)
-                except InputError:
-                    index = built if built is not None else build_index(retriever, dataset.load_map(map_rel, sample=sample))
-                    try:
-                        save_index(path, index, key)
-                        index, _ = load_index(path, _index_class(retriever), key=key)  # mmap: pages shared
-                        self.last = "built"
-                    except OSError:
-                        self.last = "built-unsaved"
-                    else:
-                        prune_cache(folder, keep=(path,), max_bytes=cap)
+            index, self.last = build_and_save(path, retriever, key, lambda: dataset.load_map(map_rel, sample=sample),
+                                              built=built, unsaved_ok=True)
+            if self.last == "built":
+                prune_cache(folder, keep=(path,), max_bytes=cap)
         self.key, self.index = key, index
         self.build_s = time.perf_counter() - t0
         return index
+
+
+def read_index(path: str | Path, retriever, key: str, *, cached: bool = True):
+    """The valid index of ``retriever`` at ``path`` (:func:`load_index` with ``key``: InputError when it
+    is missing, stale, corrupt or not an index). A file of the cache (``cached``) is read under its shared
+    lock, so that a pruner in another process does not remove it midway (once read, its arrays are mapped
+    and its removal harmless), and touched (used: the last file :func:`prune_cache` removes); a file the
+    user named is neither locked nor touched."""
+    with index_lock(path, exclusive=False) if cached else contextlib.nullcontext():
+        index, _ = load_index(path, _index_class(retriever), key=key)
+        if cached:
+            touch(path)
+    return index
+
+
+def build_and_save(path: str | Path, retriever, key: str, load_map, *, cached: bool = True, force: bool = False,
+                   built=None, unsaved_ok: bool = False):
+    """Build the index of ``retriever`` for the map ``load_map()`` gives (or take ``built``), save it at
+    ``path`` and return it read back (memory-mapped: processes that load one file share its pages) with
+    what happened: ``(index, "built")``.
+
+    A file of the cache (``cached``) is built under its exclusive lock (which a loader and a pruner
+    elsewhere respect) and, unless ``force``, first loaded if valid: another process may have built it
+    while this one waited (``(index, "loaded")``, touched). A file the user named is built without a lock.
+    A save that fails raises its OSError, or with ``unsaved_ok`` gives ``(index, "built-unsaved")``."""
+    with index_lock(Path(path)) if cached else contextlib.nullcontext():
+        if cached and not force:
+            try:
+                index, _ = load_index(path, _index_class(retriever), key=key)
+            except InputError:
+                pass  # missing, stale or corrupt: built and replaced
+            else:
+                touch(path)
+                return index, "loaded"
+        index = built if built is not None else build_index(retriever, load_map())
+        try:
+            save_index(path, index, key)
+        except OSError:
+            if not unsaved_ok:
+                raise
+            return index, "built-unsaved"
+        return load_index(path, _index_class(retriever), key=key)[0], "built"
 
 
 class index_lock:
@@ -508,20 +536,17 @@ class index_lock:
 
     def __enter__(self):
         try:
-            import fcntl
+            import fcntl  # noqa: F401
         except ImportError:  # no file locks here (Windows): the caller goes ahead as if it held it
             self.held = True
             return self
-        mode = (fcntl.LOCK_EX if self.exclusive else fcntl.LOCK_SH) | (0 if self.wait else fcntl.LOCK_NB)
         try:
             if self.wait and self.exclusive:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
             while True:
                 self.fh = _open_lock(self.path)
-                try:
-                    fcntl.flock(self.fh, mode)
-                except BlockingIOError:  # without wait: another process holds it
-                    break
+                if not take_lock(self.fh, exclusive=self.exclusive, wait=self.wait):
+                    break  # without wait: another process holds it
                 try:
                     if os.fstat(self.fh.fileno()).st_ino == os.stat(self.path).st_ino:
                         self.held = True
@@ -531,7 +556,7 @@ class index_lock:
                 if not self.wait:
                     break
                 self.fh.close()
-        except OSError:  # the folder cannot be written, or a FIFO / folder named like the lock
+        except (OSError, InputError):  # the folder cannot be written, or a FIFO / folder named like the lock
             pass
         if self.fh is not None:
             self.fh.close()
