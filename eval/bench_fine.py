@@ -14,7 +14,9 @@ variant is ``--set key=value`` on top of ``--preset``, as in ``bevclassic eval``
 ``--vs`` runs further configurations on the same samples in the same process and
 prints the paired fixed / broken counts against the first and the CPU times (``time.process_time`` of
 the fine stage, interleaved sample by sample, so machine load hits both alike). ``--truth-probe``
-also tells each loss's search from its score (:func:`search_or_score`)::
+also tells each loss's search from its score (:func:`search_or_score`); ``--corridor-probe`` searches
+every answer's road at the last level, both ways (:func:`corridor_probe`), and prints what taking the
+corridor's best placement would fix and break at a few margins::
 
     PYTHONPATH=. .venv/bin/python eval/bench_fine.py DATASET [DATASET ...] --out OUT.jsonl \\
         [--set aligner.options.seed_radius_m=8] [--vs 'select=confidence top_k=1' ...] [--limit N]
@@ -119,7 +121,7 @@ class RetrievalCache:
 
 
 def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, truth: Pose2D,
-                    truth_probe: bool = False) -> dict:
+                    truth_probe: bool = False, corridor: bool = False) -> dict:
     """Run the fine stage on one cached retrieval and describe what it did (``truth_probe``:
     a lost sample also gets :func:`search_or_score`)."""
     true_cell = grid.cell_of(truth.xy) if grid.contains(truth.xy) else None
@@ -163,7 +165,52 @@ def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, 
     r0 = next((a for a in aligned if a.rank == 0), None)
     if truth_probe and rec["loss"] and r0 is not None and r0.alignment.pose is not None:
         rec["probe"] = search_or_score(loc, query, window, grid, r0, truth)
+    if corridor and chosen is not None and aligned[chosen].alignment.pose is not None:
+        rec["corridor"] = corridor_probe(loc, query, window, grid, aligned[chosen], truth)
     return rec
+
+
+def _answer_state(al):
+    """The answer's own last-level state (yaw_deg, xy, score, ...) of an alignment's debug."""
+    last = max((k for k in al.debug if k.startswith("level") and k.endswith("_states") and k[5:-7].isdigit()),
+               key=lambda k: int(k[5:-7]))
+    return min(al.debug[last], key=lambda st: math.hypot(st[1][0] - al.pose.x, st[1][1] - al.pose.y))
+
+
+def corridor_probe(loc: Localizer, query, window, grid: SearchGrid, aligned, truth: Pose2D) -> dict:
+    """The best last-level placement along the answer's road, either way (+-40 m,
+    ``last_level_along_road``), against the answer's own last-level score."""
+    from bevclassic.alignment.correlation import last_level_along_road
+
+    al = aligned.alignment
+    peaks = last_level_along_road(query, window, grid, aligned.candidate, al.pose, loc.aligner.config)
+    out = {"answer_score": round(float(_answer_state(al)[2]), 4)}
+    if peaks:
+        e = pose_errors(peaks[0].pose, truth)
+        out.update(best_score=round(float(peaks[0].score), 4), best_err=round(e["err"], 3),
+                   best_yaw_err=round(e["yaw_err"], 2))
+    return out
+
+
+#: margins at which the corridor probe's replacement is counted
+CORRIDOR_MARGINS = (0.0, 0.005, 0.01, 0.02, 0.03)
+
+
+def corridor_counts(recs: list[dict], tol: float = 1.0) -> list[tuple[float, int, int, int]]:
+    """(margin, hits, fixed, broken) at ``tol`` metres if the corridor's best placement replaced
+    every answer it beats by more than the margin (records without a probe keep their answer)."""
+    out = []
+    for m in CORRIDOR_MARGINS:
+        hits = fixed = broken = 0
+        for r in recs:
+            old = r["final"]["err"] if r["final"] else math.inf
+            c = r.get("corridor", {})
+            new = c["best_err"] if "best_score" in c and c["best_score"] > c["answer_score"] + m else old
+            hits += new <= tol
+            fixed += new <= tol < old
+            broken += old <= tol < new
+        out.append((m, hits, fixed, broken))
+    return out
 
 
 def search_or_score(loc: Localizer, query, window, grid: SearchGrid, aligned, truth: Pose2D) -> dict:
@@ -173,10 +220,7 @@ def search_or_score(loc: Localizer, query, window, grid: SearchGrid, aligned, tr
     the coarse basin), ``score`` when the answer does (no search setting keeps the truth)."""
     from bevclassic.alignment.correlation import last_level_peak_near
 
-    al = aligned.alignment
-    last = max((k for k in al.debug if k.startswith("level") and k.endswith("_states") and k[5:-7].isdigit()),
-               key=lambda k: int(k[5:-7]))
-    answer = min(al.debug[last], key=lambda st: math.hypot(st[1][0] - al.pose.x, st[1][1] - al.pose.y))
+    answer = _answer_state(aligned.alignment)
     peak = last_level_peak_near(query, window, grid, aligned.candidate, truth, loc.aligner.config)
     e = pose_errors(peak.pose, truth)
     return {"truth_err": round(e["err"], 2), "truth_score": round(peak.score, 4),
@@ -191,7 +235,7 @@ def _dataset(arg: str, limit: int | None) -> tuple[Dataset, int | None]:
 
 
 def run(datasets, configs: list[dict], *, cache: Path | None, limit: int | None, out: Path | None,
-        truth_probe: bool = False):
+        truth_probe: bool = False, corridor: bool = False):
     """Diagnose every sample under each config (interleaved); returns one record list per config."""
     locs = [Localizer(c) for c in configs]
     rcache = RetrievalCache(cache, locs[0])
@@ -209,7 +253,7 @@ def run(datasets, configs: list[dict], *, cache: Path | None, limit: int | None,
                 retrieval = rcache.get(ds, sample, query, window, grid)
                 for i, loc in enumerate(locs):
                     rec = {"dataset": ds.root.name, "id": sample.id, "config": i}
-                    rec.update(diagnose_sample(loc, query, window, grid, retrieval, sample.pose, truth_probe))
+                    rec.update(diagnose_sample(loc, query, window, grid, retrieval, sample.pose, truth_probe, corridor))
                     results[i].append(rec)
                     if fh is not None:
                         fh.write(json.dumps(rec) + "\n")
@@ -347,6 +391,8 @@ def main(argv=None) -> int:
     ap.add_argument("--labels", nargs="+", default=None, help="names of the configs in the report")
     ap.add_argument("--truth-probe", action="store_true",
                     help="refine each lost sample's truth at the last level: a search or a score loss?")
+    ap.add_argument("--corridor-probe", action="store_true",
+                    help="search every answer's road at the last level, both ways: what would the best fix / break?")
     ap.add_argument("--cpu", nargs="*", default=None, metavar="DATASET",
                     help="also time whole queries of every config on these datasets (PATH or PATH:N)")
     args = ap.parse_args(argv)
@@ -359,7 +405,8 @@ def main(argv=None) -> int:
             res[rec["config"]].append(rec)
     else:
         res = run(args.datasets, configs, cache=Path(args.cache) if args.cache else None, limit=args.limit,
-                  out=Path(args.out) if args.out else None, truth_probe=args.truth_probe)
+                  out=Path(args.out) if args.out else None, truth_probe=args.truth_probe,
+                  corridor=args.corridor_probe)
     for i, recs in enumerate(res):
         print(f"config {i}: {json.dumps(summary(recs))}")
         for r in recs:
@@ -370,6 +417,9 @@ def main(argv=None) -> int:
                       f"{r['coarse']['err'] if r['coarse'] else -1:.1f}/{r['coarse']['yaw_err'] if r['coarse'] else -1:.0f}"
                       f" aligned={[(a['rank'], a['score'], a['err']) for a in r['aligned']]}"
                       + (f" probe={r['probe']}" if "probe" in r else ""))
+        if any("corridor" in r for r in recs):
+            print(f"  corridor probe, R@1 m if its best replaced the answer: " + "; ".join(
+                f"margin {m:g}: {h} (+{f} -{b})" for m, h, f, b in corridor_counts(recs)))
     if args.report:
         labels = args.labels or [f"config {i}" for i in range(len(res))]
         cpu = cpu_per_query(args.cpu, configs, limit=args.limit) if args.cpu else None

@@ -403,6 +403,43 @@ def test_last_level_peak_near_refines_a_pose_to_the_known_one(scene):
     assert far.pose.distance(pose) > 4.0 and far.score < peak.score  # 1.5 m reach: stays away
 
 
+def test_last_level_along_road_finds_the_known_pose_from_a_slid_one(scene):
+    """Started 12 m along the road from the known pose (a slid answer), the corridor search at the
+    last level finds the known pose (within a pixel), above the slid pose's own basin; started 12 m along and turned
+    round, it finds it at the reverse heading."""
+    from bevclassic.alignment.correlation import CorrelationAligner, last_level_along_road, last_level_peak_near
+
+    pose, query, window, grid = scene
+    cfg = CorrelationAligner.Config()
+    cand = Candidate(grid.cell_of(pose.xy), 1.0, pose=pose)
+    u = np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
+    slid = Pose2D(pose.x + 12.0 * u[0], pose.y + 12.0 * u[1], pose.yaw)
+    peaks = last_level_along_road(query, window, grid, cand, slid, cfg, reach_m=20.0)
+    assert peaks[0].pose.distance(pose) < 0.5 and math.degrees(peaks[0].pose.yaw_error(pose)) < 0.5
+    assert peaks[0].score > last_level_peak_near(query, window, grid, cand, slid, cfg).score + 0.05
+    assert [p.score for p in peaks] == sorted((p.score for p in peaks), reverse=True)
+    turned = Pose2D(slid.x, slid.y, pose.yaw + math.pi)
+    best = last_level_along_road(query, window, grid, cand, turned, cfg, reach_m=20.0)[0]
+    assert best.pose.distance(pose) < 0.5 and math.degrees(best.pose.yaw_error(pose)) < 0.5
+    with pytest.raises(ValueError, match="cover the line"):
+        last_level_along_road(query, window, grid, cand, slid, cfg, step_m=5.0, radius_m=2.0)
+
+
+def test_bench_fine_corridor_counts_a_replacement_only_past_the_margin():
+    """eval/bench_fine.py's corridor tally: a miss whose corridor best is the truth and beats the
+    answer by 0.02 is fixed at margins below 0.02, a hit whose corridor best lies far off and beats it
+    by 0.004 is broken at margin 0 only; a record without a probe keeps its answer."""
+    from _eval_modules import load_eval
+
+    bench = load_eval("bench_fine")
+    recs = [{"final": {"err": 15.0}, "corridor": {"answer_score": 0.80, "best_score": 0.82, "best_err": 0.2}},
+            {"final": {"err": 0.3}, "corridor": {"answer_score": 0.90, "best_score": 0.904, "best_err": 30.0}},
+            {"final": {"err": 0.5}}, {"final": None}]
+    got = {m: (h, f, b) for m, h, f, b in bench.corridor_counts(recs)}
+    assert got[0.0] == (2, 1, 1) and got[0.005] == (3, 1, 0) and got[0.01] == (3, 1, 0)
+    assert got[0.02] == (2, 0, 0) and got[0.03] == (2, 0, 0)
+
+
 def test_bench_fine_tells_a_search_loss_from_a_score_loss(scene):
     """eval/bench_fine.py's probe on a right answer: refined from the known pose it finds the
     answer's own basin (a tie, within the canvas' pixel phase); refined from a pose 20 m away

@@ -69,7 +69,7 @@ from ._search import (SearchRegion, canvas_ncc, common_classes, map_canvas, quer
                       stacked_query, valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
-           "correlation_search", "placement_ncc", "last_level_peak_near"]
+           "correlation_search", "placement_ncc", "last_level_peak_near", "last_level_along_road"]
 
 #: answers at or above this confidence are the trustworthy ones
 CONFIDENCE_THRESHOLD = 0.3
@@ -256,6 +256,37 @@ def last_level_peak_near(query: BEVRaster, window: MapRaster, grid: SearchGrid, 
                  math.degrees(pose.yaw), np.array([pose.x, pose.y]), float(steps[li]), float(steps[li - 1]),
                  radius_m, cfg, _variance_mode(cfg, li))
     return Peak(_state_pose(st), st[2])
+
+
+def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
+                          pose: Pose2D, cfg: "CorrelationAligner.Config", reach_m: float = 40.0,
+                          step_m: float = 3.0, radius_m: float = 2.0) -> list[Peak]:
+    """The last level's best placement near each point of the line through ``pose`` along its
+    heading, ``-reach_m`` to ``+reach_m`` every ``step_m`` (each point +-``radius_m``), at the
+    pose's heading and at its reverse; best first. A diagnosis of corridors: where a road looks
+    alike further along (or turned round), the coarser levels rank the truth's basin below slid
+    peaks, and this search of the whole corridor at the finest level tells whether the score
+    would still prefer it. One map canvas per direction."""
+    if len(cfg.resolutions) < 2:
+        raise ValueError("the aligner has one level only: no local last-level search")
+    if not (reach_m >= 0 and step_m > 0 and radius_m > 0) or 2.0 * radius_m < step_m:
+        raise ValueError(f"reach_m >= 0, step_m > 0 and radius_m >= step_m / 2 (the points' windows must "
+                         f"cover the line), got {reach_m}, {step_m}, {radius_m}")
+    classes, weights, levels = _prepare_levels(query, window, cfg)
+    li = len(levels) - 1
+    region = search_region(window, grid, candidate)
+    steps = cfg.heading_steps_deg
+    along = np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
+    pts = np.array([pose.x, pose.y])[None] + np.arange(-reach_m, reach_m + 1e-9, step_m)[:, None] * along[None]
+    pts = pts[region.contains(pts)]
+    peaks: list[Peak] = []
+    for turn in ((0.0, 180.0) if len(pts) else ()):
+        for st in _refine_shared(window, classes, weights, levels[li], region, math.degrees(pose.yaw) + turn,
+                                 list(pts), float(steps[li]), float(steps[li - 1]), radius_m, cfg,
+                                 _variance_mode(cfg, li)):
+            if np.isfinite(st[2]):
+                peaks.append(Peak(_state_pose(st), st[2]))
+    return sorted(peaks, key=lambda p: -p.score)
 
 
 def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion, seeds: list[float],
