@@ -834,6 +834,8 @@ def inner_file_name(name: str, what: str) -> str:
 #: samples.jsonl while a DatasetWriter writes it: renamed when the writer closes without an error,
 #: so that a build killed halfway leaves no dataset that validates with part of its samples
 PARTIAL_SAMPLES = "samples.jsonl.part"
+#: the lock a :class:`DatasetWriter` holds on its folder while it writes (an empty file after)
+WRITE_LOCK = ".write.lock"
 
 
 class DatasetWriter:
@@ -851,18 +853,29 @@ class DatasetWriter:
 
     def __init__(self, root: str | Path, *, classes: Sequence[str] = CLASSES, grid_cells: int = 10,
                  overwrite: bool = False, allow_outside_paths: bool = False):
+        from ._io import FolderLock
+
         self.root = Path(root)
         self.header = DatasetHeader(tuple(classes), int(grid_cells))
         self.check_target(self.root, overwrite=overwrite)
         self.root.mkdir(parents=True, exist_ok=True)
-        head = self.header.to_dict()
-        if allow_outside_paths:  # e.g. sensor files symlinked into the source data, not copied
-            head["allow_outside_paths"] = True
-        # an old samples.jsonl goes first: beside maps and queries being rewritten it would be read
-        # as a finished dataset if this build stops halfway
-        (self.root / "samples.jsonl").unlink(missing_ok=True)
-        (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
-        self._f = open(self.root / PARTIAL_SAMPLES, "w", encoding="utf-8")
+        # one writer per dataset folder, held until close: `synth --out d --overwrite` beside a running
+        # `synth --out d` truncated the first's samples.jsonl.part under it, both said "wrote N samples",
+        # and d held the second's samples beside the first's map
+        self._lock: FolderLock | None = FolderLock(self.root, name=WRITE_LOCK)
+        try:
+            self._check_contents(self.root, overwrite)  # again, now that no other writer can start
+            head = self.header.to_dict()
+            if allow_outside_paths:  # e.g. sensor files symlinked into the source data, not copied
+                head["allow_outside_paths"] = True
+            # an old samples.jsonl goes first: beside maps and queries being rewritten it would be read
+            # as a finished dataset if this build stops halfway
+            (self.root / "samples.jsonl").unlink(missing_ok=True)
+            (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
+            self._f = open(self.root / PARTIAL_SAMPLES, "w", encoding="utf-8")
+        except BaseException:
+            self._release()
+            raise
         self._ids: set[str] = set()
 
     @staticmethod
@@ -873,6 +886,16 @@ class DatasetWriter:
         root = Path(root)
         if not root.is_dir():
             return
+        if (root / WRITE_LOCK).is_file() and not (root / WRITE_LOCK).is_symlink():
+            # a build running now: said before this one does any work, not "did not finish: --overwrite"
+            # (the advice that put a second writer onto the first)
+            from ._io import FolderLock
+
+            FolderLock(root, name=WRITE_LOCK).release()
+        DatasetWriter._check_contents(root, overwrite)
+
+    @staticmethod
+    def _check_contents(root: Path, overwrite: bool) -> None:
         if overwrite and any((root / n).exists() for n in ("samples.jsonl", PARTIAL_SAMPLES, "dataset.json")):
             return
         if (root / "samples.jsonl").exists():
@@ -880,7 +903,7 @@ class DatasetWriter:
         if (root / PARTIAL_SAMPLES).exists():
             raise FileExistsError(f"{root} holds a dataset whose writing did not finish ({PARTIAL_SAMPLES}); "
                                   "replace it with --overwrite (overwrite=True)")
-        entries = sorted(p.name for p in root.iterdir())
+        entries = sorted(p.name for p in root.iterdir() if p.name != WRITE_LOCK)
         if entries:
             raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "
                                   "use a new or empty folder" + (" (--overwrite replaces a dataset only)"
@@ -924,8 +947,16 @@ class DatasetWriter:
     def close(self) -> None:
         """Finish the dataset: ``samples.jsonl`` appears (complete) only now."""
         if not self._f.closed:
-            self._f.close()
-            os.replace(self.root / PARTIAL_SAMPLES, self.root / "samples.jsonl")
+            try:
+                self._f.close()
+                os.replace(self.root / PARTIAL_SAMPLES, self.root / "samples.jsonl")
+            finally:
+                self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def __enter__(self):
         return self
@@ -935,6 +966,7 @@ class DatasetWriter:
             self.close()
         elif not self._f.closed:  # unfinished: stays samples.jsonl.part, which no reader takes
             self._f.close()
+            self._release()
 
 
 # --- predictions -----------------------------------------------------------------------
