@@ -2,6 +2,7 @@
 output-path checks for the commands, and the lock that keeps one writer per folder."""
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -218,6 +219,35 @@ def listed_files(folder: str | Path, marker: str) -> set[str]:
     names = files.values() if isinstance(files, dict) else files if isinstance(files, list) else ()
     return {v for v in names if isinstance(v, str) and v and v != marker and "/" not in v and "\\" not in v
             and not v.startswith(".")}
+
+
+def mark_incomplete(folder: str | Path, marker: str, files, **record) -> None:
+    """Replace ``folder/marker`` by ``{**record, "complete": false, "files": [...]}`` before a command
+    rewrites its files there (and again, with what it wrote, when it stops halfway): a ``localize`` /
+    ``bev`` stopped mid-way left the earlier run's marker (another sample's pose, error, ACCEPT) beside
+    this run's pictures, and a first run stopped so left a folder the next run refused as not its own.
+    ``files`` (what the earlier run listed and this one may write) are removed as stale by the next run."""
+    names = sorted({f for f in files if isinstance(f, str)})
+    atomic_write_text(Path(folder) / marker, json.dumps({**record, "complete": False, "files": names},
+                                                        indent=2) + "\n")
+
+
+@contextlib.contextmanager
+def writing_own_folder(folder: str | Path, marker: str, earlier: set[str], likely, files, **record):
+    """Around the writes of a command's files into its own folder: ``marker`` says "incomplete"
+    (:func:`mark_incomplete`) until the block writes the finished one; when the block raises (Ctrl-C,
+    SIGTERM, a full disk) it lists also what was written (``files``: the caller's list, or mapping of
+    names, filled as it goes), so that the next run removes them if it does not write them again."""
+    mark_incomplete(folder, marker, set(earlier) | set(likely), **record)
+    try:
+        yield
+    except BaseException:
+        written = files.values() if isinstance(files, dict) else files
+        try:
+            mark_incomplete(folder, marker, set(earlier) | set(likely) | set(written), **record)
+        except OSError:  # a full disk: the first marker stays, the original error is the one to see
+            pass
+        raise
 
 
 def remove_stale(folder: str | Path, earlier: set[str], now) -> None:

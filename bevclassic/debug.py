@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import check_own_folder, listed_files, remove_stale
+from ._io import atomic_write_text, check_own_folder, listed_files, remove_stale, writing_own_folder
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, fit, heat,
@@ -273,17 +273,27 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
 
     Returns the bundle's JSON content (also written to ``out/bundle.json``).
     """
-    import cv2
-
     out = Path(out)
     check_own_folder(out, "bundle.json", "localize bundle")
     earlier = listed_files(out, "bundle.json")
     out.mkdir(parents=True, exist_ok=True)
     sample = dataset[sample_id]
     result = localizer.localize_sample(dataset, sample, reuse_window=False)
+    files: dict[str, str] = {}
+    with writing_own_folder(out, "bundle.json", earlier, _BUNDLE_PICTURES, files, sample=sample_id):
+        return _write_bundle(dataset, sample, sample_id, localizer, result, out, earlier, files, config_record)
+
+
+#: the pictures every bundle may hold (besides its debug_<stage>_<key>.png)
+_BUNDLE_PICTURES = ("query.png", "window.png", "places.png", "overlay.png", "composite.png")
+
+
+def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result, out: Path, earlier: set[str],
+                  files: dict[str, str], config_record: dict | None) -> dict:
+    import cv2
+
     window, grid = dataset.load_window(sample)
     truth = sample.pose
-    files: dict[str, str] = {}
     panels: list[np.ndarray] = []
 
     if result.query is not None:
@@ -385,6 +395,6 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
                 (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, WHITE, 1, cv2.LINE_AA)
     files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
     bundle["files"] = files
-    (out / "bundle.json").write_text(json.dumps(bundle, indent=2) + "\n", encoding="utf-8")
+    atomic_write_text(out / "bundle.json", json.dumps(bundle, indent=2) + "\n")
     remove_stale(out, earlier, files.values())  # an earlier bundle's pictures (another sample, aligner)
     return bundle

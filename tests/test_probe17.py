@@ -38,3 +38,67 @@ def test_a_second_dataset_writer_on_a_folder_being_written_is_refused_naming_the
     with DatasetWriter(d, overwrite=True) as w2:
         w2.add_sample({"id": "b", "map": "maps/m.png", "query": "queries/b.png"})
     assert [s["id"] for _, s in read_jsonl(d / "samples.jsonl")] == ["b"]
+
+
+# --- localize / bev stopped while writing: no bundle that names one sample beside another's pictures --
+def test_a_localize_bundle_stopped_while_written_is_marked_incomplete_and_can_be_written_again(tmp_path,
+                                                                                                monkeypatch):
+    import bevclassic.debug as debug
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    from bevclassic.config import parse_overrides
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=2, seed=2)
+    ds = Dataset(root)
+    loc = Localizer(resolve(None, parse_overrides([v for v in PLANTED_SET if v != "--set"]))[1])
+    out = tmp_path / "b"
+    debug.write_bundle(ds, "s000", loc, out)
+    assert json.loads((out / "bundle.json").read_text())["sample"] == "s000"
+
+    def stop(*a, **k):  # Ctrl-C (or SIGTERM) after the query and window pictures, before bundle.json
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(debug, "tile", stop)
+    with pytest.raises(KeyboardInterrupt):
+        debug.write_bundle(ds, "s001", loc, out)
+    # before: bundle.json still said s000 (its pose, error, ACCEPT) beside s001's query.png / window.png
+    b = json.loads((out / "bundle.json").read_text())
+    assert b.get("complete") is False and b["sample"] == "s001", b
+    monkeypatch.undo()
+    assert debug.write_bundle(ds, "s001", loc, out)["sample"] == "s001"  # its own folder: written again
+    b = json.loads((out / "bundle.json").read_text())
+    assert b["sample"] == "s001" and "complete" not in b and (out / "composite.png").is_file()
+
+
+def test_a_bev_folder_stopped_while_written_is_marked_incomplete_and_can_be_written_again(tmp_path, monkeypatch,
+                                                                                           capsys):
+    import bevclassic.cli.bev as bev
+    from bevclassic.cli import main
+
+    rng = np.random.default_rng(0)
+    for name in ("a", "c"):
+        pts = rng.uniform(-20, 20, (500, 4)).astype(np.float32)
+        pts[:, 2] = 0.0
+        pts[:, 3] = 0.5
+        pts.tofile(tmp_path / f"{name}.bin")
+    out = tmp_path / "o"
+    argv = ["bev", "--format", "kitti_bin", "-q", "--out", str(out)]
+    assert main([*argv[:1], str(tmp_path / "a.bin"), *argv[1:]]) == 0
+    assert json.loads((out / "bev.json").read_text())["id"] == "a"
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bev, "_stat_pictures", stop)  # after bev.png of c.bin, before bev.json
+    assert main([*argv[:1], str(tmp_path / "c.bin"), *argv[1:]]) == 130
+    s = json.loads((out / "bev.json").read_text())
+    assert s.get("complete") is False and s["id"] == "c", s  # before: "a" beside c's bev.png
+    monkeypatch.undo()
+    assert main([*argv[:1], str(tmp_path / "c.bin"), *argv[1:]]) == 0
+    s = json.loads((out / "bev.json").read_text())
+    assert s["id"] == "c" and "complete" not in s

@@ -139,11 +139,8 @@ def _load_input(args):
 
 
 def run(args) -> int:
-    from .._io import check_out_dir, check_own_folder, listed_files, remove_stale
-    from ..config import parse_overrides, to_mapping
-    from ..raster import write_bitmask_png
-    from ..registry import create
-    from ..viz import colorize, save_rgb
+    from .._io import check_out_dir, check_own_folder, listed_files, remove_stale, writing_own_folder
+    from ..config import parse_overrides
 
     out = check_out_dir(args.out)
     check_own_folder(out, "bev.json", "bev output folder")
@@ -152,44 +149,20 @@ def run(args) -> int:
     options = parse_overrides(args.set)
     if args.history is not None:
         options["max_history"] = args.history
+    from ..registry import create
+
     seg = create("segmenter", "lidar", options)
     t0 = time.process_time()
     result = seg.build(inputs)
     cpu_s = time.process_time() - t0
-    bev = result.raster
     out.mkdir(parents=True, exist_ok=True)
-
-    # -- lidar section ------------------------------------------------------------------
-    write_bitmask_png(out / "bev.png", (bev.layers >= 0.5) & bev.valid[None])
-    import cv2
-
-    cv2.imwrite(str(out / "bev_valid.png"), bev.valid.astype(np.uint8) * 255)
-    color = colorize(bev.layers, bev.classes, bev.valid)
-    save_rgb(out / "bev_color.png", color)
-    pics = _stat_pictures(result)
-    for k, img in pics.items():
-        save_rgb(out / f"{k}.png", img)
-    row = [color, pics["stats_min_height"], pics["stats_intensity"], pics["barriers"]]
-    save_rgb(out / "bev_panels.png", np.concatenate([np.pad(p, ((2, 2), (2, 2), (0, 0))) for p in row], 1))
-    res2 = bev.resolution ** 2
-    summary = {
-        "source": str(args.source), "id": name, "points": result.n_points,
-        "cpu_s": round(cpu_s, 3), "valid_m2": float(bev.valid.sum() * res2),
-        "area_m2": {c: float(((bev.layer(c) >= 0.5) & bev.valid).sum() * res2) for c in bev.classes},
-        "marking_segments": int(len(result.markings.segments)),
-        "options": to_mapping(seg.config),
-    }
-    files = ["bev.png", "bev_valid.png", "bev_color.png", "bev_panels.png"] + [f"{k}.png" for k in pics]
-
-    # -- camera section (hook owned by bevclassic.camera) --------------------------------
-    _, panels = _camera_hooks()
-    if panels is not None and inputs.sensors.get("cameras"):
-        extra = panels(inputs, out, lidar=result, args=args)
-        files += [str(Path(p).name) for p in extra or []]
-
-    summary["files"] = files
-    (out / "bev.json").write_text(json.dumps(summary, indent=2))
+    files: list[str] = []
+    # bev.json says "incomplete" while the pictures are written: a run stopped halfway left the earlier
+    # sweep's bev.json beside this one's bev.png
+    with writing_own_folder(out, "bev.json", earlier, _BEV_PICTURES, files, source=str(args.source), id=name):
+        summary = _write(args, out, inputs, name, seg, result, cpu_s, files)
     remove_stale(out, earlier, files)  # e.g. an earlier sample's camera pictures beside a lidar-only BEV
+    bev = result.raster
     if not args.quiet:
         print(f"bev       {name}: {result.n_points} points, {cpu_s * 1000:.0f} ms CPU")
         print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
@@ -200,6 +173,55 @@ def run(args) -> int:
         print(f"options   {json.dumps(summary['options'])}")
     print(f"wrote     {out}/ ({', '.join(files)}, bev.json)")
     return 0
+
+
+#: the pictures of the lidar section (besides the per-cell statistics)
+_BEV_PICTURES = ("bev.png", "bev_valid.png", "bev_color.png", "bev_panels.png")
+
+
+def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files: list[str]) -> dict:
+    """Write the pictures and bev.json (last); ``files`` gets each name as it is written."""
+    import cv2
+
+    from .._io import atomic_write_text
+    from ..config import to_mapping
+    from ..raster import write_bitmask_png
+    from ..viz import colorize, save_rgb
+
+    bev = result.raster
+    # -- lidar section ------------------------------------------------------------------
+    write_bitmask_png(out / "bev.png", (bev.layers >= 0.5) & bev.valid[None])
+    files.append("bev.png")
+    cv2.imwrite(str(out / "bev_valid.png"), bev.valid.astype(np.uint8) * 255)
+    files.append("bev_valid.png")
+    color = colorize(bev.layers, bev.classes, bev.valid)
+    save_rgb(out / "bev_color.png", color)
+    files.append("bev_color.png")
+    pics = _stat_pictures(result)
+    for k, img in pics.items():
+        save_rgb(out / f"{k}.png", img)
+        files.append(f"{k}.png")
+    row = [color, pics["stats_min_height"], pics["stats_intensity"], pics["barriers"]]
+    save_rgb(out / "bev_panels.png", np.concatenate([np.pad(p, ((2, 2), (2, 2), (0, 0))) for p in row], 1))
+    files.append("bev_panels.png")
+    res2 = bev.resolution ** 2
+    summary = {
+        "source": str(args.source), "id": name, "points": result.n_points,
+        "cpu_s": round(cpu_s, 3), "valid_m2": float(bev.valid.sum() * res2),
+        "area_m2": {c: float(((bev.layer(c) >= 0.5) & bev.valid).sum() * res2) for c in bev.classes},
+        "marking_segments": int(len(result.markings.segments)),
+        "options": to_mapping(seg.config),
+    }
+
+    # -- camera section (hook owned by bevclassic.camera) --------------------------------
+    _, panels = _camera_hooks()
+    if panels is not None and inputs.sensors.get("cameras"):
+        extra = panels(inputs, out, lidar=result, args=args)
+        files += [str(Path(p).name) for p in extra or []]
+
+    summary["files"] = list(files)
+    atomic_write_text(out / "bev.json", json.dumps(summary, indent=2))
+    return summary
 
 
 if __name__ == "__main__":  # pragma: no cover
