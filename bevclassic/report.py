@@ -29,6 +29,12 @@ def pct(v, nd: int = 1, unit: str = "%") -> str:
     return f"{100 * v:.{nd}f}{unit}"
 
 
+def md_cell(text) -> str:
+    """``text`` as one markdown table cell: on one line, a ``|`` escaped (a failure reason of another
+    tool's predictions.jsonl, a run's name or preset label: either split its row into more columns)."""
+    return " ".join(str(text).split()).replace("|", "\\|")
+
+
 def _num(v, unit="", nd: int = 2) -> str:
     return "-" if v is None else f"{v:.{nd}f}{unit}"
 
@@ -94,7 +100,7 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
     if metrics.get("failures"):
         lines += ["", "## Not localized (ok: false)", "", "| reason | samples |", "|---|---|"]
         # a reason is free text (another tool's predictions.jsonl): a '|' or a newline in it broke the table
-        lines += [f"| {' '.join(str(k).split()).replace('|', chr(92) + '|')} | {v} |"
+        lines += [f"| {md_cell(k)} | {v} |"
                   for k, v in sorted(metrics["failures"].items())]
     if pictures:
         lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in pictures]
@@ -260,7 +266,7 @@ def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overa
         if isinstance(frames, int) and most is not None and most < frames:
             frames = f"{frames} (used <= {most})"
         lines.append(
-            f"| {name} | {rec.get('preset', '-')} | {frames} | {s['n']} | {pct(s['top1x1'])} | "
+            f"| {md_cell(name)} | {md_cell(rec.get('preset', '-'))} | {frames} | {s['n']} | {pct(s['top1x1'])} | "
             f"{pct(s['top3x3'])} | {pct(r['1'])} | {pct(r['2'])} | {pct(r['5'])} | {pct(r['10'])} | "
             f"{pct(sr['1'])} | {pct(sr['2'])} | {pct(h['1'])} | {pct(h['3'])} | {pct(h['5'])} | "
             f"{_num(s['median_error_m'], ' m')} | {'-' if cpu is None else f'{cpu:.0f}'} |")

@@ -102,3 +102,29 @@ def test_a_bev_folder_stopped_while_written_is_marked_incomplete_and_can_be_writ
     assert main([*argv[:1], str(tmp_path / "c.bin"), *argv[1:]]) == 0
     s = json.loads((out / "bev.json").read_text())
     assert s["id"] == "c" and "complete" not in s
+
+
+# --- eval-compare: one folder under two spellings, a bar in a row's name -----------------------------
+def test_eval_compare_refuses_one_folder_given_twice_in_any_spelling_and_keeps_rows_whole(tmp_path, capsys,
+                                                                                           monkeypatch):
+    import bevclassic as bc
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=1, town_size_m=800.0)
+    bc.evaluate(tmp_path / "d", tmp_path / "r", plots=False)
+    bc.evaluate(tmp_path / "d", tmp_path / "s", plots=False, label="mine|v2")  # a researcher's label
+    capsys.readouterr()
+    monkeypatch.chdir(tmp_path)
+    # `r r/` and `r ./r` were two rows of one run (a paired comparison of a run with itself)
+    for twice in (["r", "r/"], ["r", "./r"], ["r", str(tmp_path / "r")]):
+        assert main(["eval-compare", *twice]) == 2, twice
+        assert "given twice" in capsys.readouterr().err
+    (tmp_path / "link").symlink_to(tmp_path / "r")
+    assert main(["eval-compare", "r", "link"]) == 2
+    capsys.readouterr()
+    assert main(["eval-compare", "r", "s", "--names", "a|b,c"]) == 0
+    rows = capsys.readouterr().out.splitlines()
+    # a bar in a name or a preset label split its row into one column more than the header
+    assert all(len(row.replace("\\|", "").split("|")) == len(rows[0].split("|")) for row in rows), rows
+    assert rows[2].startswith("| a\\|b | fast |") and rows[3].startswith("| c | mine\\|v2 |"), rows

@@ -33,6 +33,15 @@ def run(args) -> int:
         except InputError as e:
             print(f"bevclassic eval-compare: error: {e}", file=sys.stderr)
             return 1
+    import os
+
+    # one folder under two spellings (r and r/, ./r, its absolute path, a link to it) was two rows of one
+    # run: told apart only by name, the names differed
+    real = [os.path.realpath(r) for r in args.runs]
+    twice = sorted({r for r, p in zip(args.runs, real) if real.count(p) > 1})
+    if twice:
+        print(f"bevclassic eval-compare: error: a run folder is given twice ({', '.join(twice)})", file=sys.stderr)
+        return 2
     names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
     if len(names) != len(args.runs):
         print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
