@@ -128,3 +128,40 @@ def test_eval_compare_refuses_one_folder_given_twice_in_any_spelling_and_keeps_r
     # a bar in a name or a preset label split its row into one column more than the header
     assert all(len(row.replace("\\|", "").split("|")) == len(rows[0].split("|")) for row in rows), rows
     assert rows[2].startswith("| a\\|b | fast |") and rows[3].startswith("| c | mine\\|v2 |"), rows
+
+
+# --- OSM: a width in feet (the OSM wiki's 10'6") is read, not dropped as "not 1..40 m" ---------------
+@pytest.mark.parametrize("width, metres", [("24'", 7.3152), ("10'6\"", 3.2004), ("12 ft", 3.6576),
+                                           ("7.5 m", 7.5), ("3,5", 3.5)])
+def test_an_osm_width_in_feet_is_read_in_metres(tmp_path, width, metres):
+    pytest.importorskip("osmium")
+    from xml.sax.saxutils import quoteattr
+
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / "m.osm"
+    p.write_text("<?xml version='1.0'?><osm version='0.6'><node id='1' lat='49.0' lon='8.4'/>"
+                 "<node id='2' lat='49.0' lon='8.402'/><way id='10'><nd ref='1'/><nd ref='2'/>"
+                 f"<tag k='highway' v='residential'/><tag k='width' v={quoteattr(width)}/></way></osm>")
+    vm = read_vector_map(p, "osm")
+    (road,) = [f for f in vm.features if f.cls == "drivable_area"]
+    box = np.asarray(road.geometry.minimum_rotated_rectangle.exterior.coords)  # a band with round ends
+    short = min(np.hypot(*(box[1] - box[0])), np.hypot(*(box[2] - box[1])))
+    # before: "ignored width="24'" (not 1..40 m)" and the class's 5.5 m (a US map's every road)
+    assert short == pytest.approx(metres, abs=0.02), (width, vm.notes)
+    assert not any("ignored width" in n for n in vm.notes)
+
+
+def test_an_osm_width_that_is_no_length_is_named_as_such_not_as_out_of_range(tmp_path):
+    pytest.importorskip("osmium")
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / "m.osm"
+    p.write_text("<?xml version='1.0'?><osm version='0.6'><node id='1' lat='49.0' lon='8.4'/>"
+                 "<node id='2' lat='49.0' lon='8.402'/><way id='10'><nd ref='1'/><nd ref='2'/>"
+                 "<tag k='highway' v='residential'/><tag k='width' v='wide'/></way>"
+                 "<way id='11'><nd ref='1'/><nd ref='2'/><tag k='highway' v='residential'/>"
+                 "<tag k='width' v='200'/></way></osm>")
+    notes = read_vector_map(p, "osm").notes
+    assert any("ignored width='wide' (not a length" in n for n in notes), notes
+    assert any("ignored width='200' (not 1..40 m)" in n for n in notes), notes

@@ -10,7 +10,8 @@ Ways with ``highway`` in :data:`ROAD_WIDTH_M` (vehicle classes; ``track``,
 ``construction``, ``proposed``, ``raceway``, ... are skipped and counted) become their
 centreline buffered to the carriageway width (round joins and ends, so junctions close):
 
-1. ``width`` in metres (``"7"``, ``"7.5 m"``; values outside 1..40 m are ignored, noted);
+1. ``width`` in metres (``"7"``, ``"7.5 m"``) or feet (``"24'"``, ``"10'6\""``, ``"12 ft"``); values
+   outside 1..40 m are ignored, noted;
 2. else ``lanes`` x :data:`LANE_WIDTH_M` (3.5 m on motorway/trunk, 3.25 m elsewhere);
 3. else the class default of :data:`ROAD_WIDTH_M` (two-way carriageway); a one-way way
    of a class that is two-way by default gets 60 % of it, at least 3.5 m.
@@ -112,6 +113,9 @@ _NO_PAINT = ("unmarked", "no", "informal")
 _OFF_SURFACE_PARKING = ("underground", "multi-storey", "rooftop", "garage_boxes", "carports", "sheds")
 _DIVIDER = (0.12, (3.0, 6.0))
 _WIDTH_RE = re.compile(r"^\s*(\d+(?:[.,]\d+)?)\s*(m|meters?|metres?)?\s*$")
+#: feet and inches, as the OSM wiki writes them (``10'``, ``10'6"``), or ``12 ft``: US maps tag widths so
+_FEET_RE = re.compile(r"""^\s*(\d+(?:\.\d+)?)\s*(?:'|ft|feet|foot)\s*(?:(\d+(?:\.\d+)?)\s*(?:"|in))?\s*$""")
+_FOOT_M = 0.3048
 _DELETE_TAG = re.compile(rb"<(node|way|relation)\s[^>]*?\baction\s*=\s*[\"']delete[\"'][^>]*>")
 _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
 
@@ -142,9 +146,15 @@ def _width(tags, key, notes, where) -> float | None:
     v = tags.get(key)
     if v is None:
         return None
-    m = _WIDTH_RE.match(v)
-    w = float(m.group(1).replace(",", ".")) if m else None
-    if w is None or not 1.0 <= w <= 40.0:
+    m, ft = _WIDTH_RE.match(v), _FEET_RE.match(v)
+    if m:
+        w = float(m.group(1).replace(",", "."))
+    elif ft:  # was "ignored width="24'" (not 1..40 m)": every road of a US map at its class's width
+        w = (float(ft.group(1)) + float(ft.group(2) or 0) / 12) * _FOOT_M
+    else:
+        _note(notes, f"ignored {key}={v!r} (not a length: metres, or feet as 10'6\")")
+        return None
+    if not 1.0 <= w <= 40.0:
         _note(notes, f"ignored {key}={v!r} (not 1..40 m)")
         return None
     return w
