@@ -165,3 +165,34 @@ def test_an_osm_width_that_is_no_length_is_named_as_such_not_as_out_of_range(tmp
     notes = read_vector_map(p, "osm").notes
     assert any("ignored width='wide' (not a length" in n for n in notes), notes
     assert any("ignored width='200' (not 1..40 m)" in n for n in notes), notes
+
+
+# --- two demos into one --out: the second does not delete the first's run under it --------------------
+def test_a_second_demo_into_a_folder_a_demo_is_running_in_is_refused_and_the_first_finishes(tmp_path, capsys,
+                                                                                            monkeypatch):
+    import bevclassic.evaluation as evaluation
+    from bevclassic.cli import main
+
+    out = tmp_path / "demo"
+    argv = ["demo", "--out", str(out), "--samples", "2", "--workers", "1", "-q"]
+    real = evaluation.evaluate
+    second = {}
+
+    def evaluate(*a, on_start=None, **k):  # the first demo, mid-evaluation: a second one starts
+        def start(todo, done):
+            if not second:
+                second["started"] = True
+                second["rc"] = main(argv)
+                second["err"] = capsys.readouterr().err
+            if on_start is not None:
+                on_start(todo, done)
+        return real(*a, on_start=start, **k)
+
+    monkeypatch.setattr(evaluation, "evaluate", evaluate)
+    # before: the second removed demo/eval (the first's run.lock with it) and ran; the first then failed
+    # with "demo/eval/predictions.jsonl: file not found"
+    assert main(argv) == 0
+    assert second["rc"] == 1 and "in use by another run" in second["err"] and f"pid {os.getpid()}" in second["err"]
+    assert len((out / "eval" / "predictions.jsonl").read_text().splitlines()) == 2
+    assert json.loads((out / "eval" / "metrics.json").read_text())["splits"]["overall"]["n"] == 2
+    assert main(argv) == 0  # once the first has finished, a demo re-runs there as before

@@ -31,6 +31,8 @@ def add_arguments(p):
 
 #: what the demo writes inside --out (and all that --fresh deletes)
 _DEMO_PARTS = ("data", "eval", "localize")
+#: the lock a demo holds on its --out while it runs (an empty file after)
+_DEMO_LOCK = ".demo.lock"
 
 
 def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
@@ -49,6 +51,27 @@ def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
 
 def run(args) -> int:
     from .._io import check_out_dir, listing
+
+    if args.samples < 1 or args.workers < 1:
+        print("bevclassic demo: error: --samples and --workers must be >= 1", file=sys.stderr)
+        return 2
+    out = check_out_dir(args.out)
+    mine = [out / n for n in _DEMO_PARTS] + [out / _DEMO_LOCK]
+    strangers = sorted(p.name for p in out.iterdir() if p not in mine) if out.is_dir() else []
+    if strangers:  # the demo deletes and rewrites its parts: never inside someone else's folder
+        print(f"bevclassic demo: error: {out} holds files the demo did not write ({listing(strangers)}); "
+              f"pick an empty or new --out", file=sys.stderr)
+        return 2
+    from .._io import FolderLock
+
+    out.mkdir(parents=True, exist_ok=True)
+    # one demo per --out: a second one deleted the first's eval/ (its run.lock with it) and data/ under it,
+    # and the first failed with "eval/predictions.jsonl: file not found"
+    with FolderLock(out, name=_DEMO_LOCK):
+        return _run(args, out, mine[:-1])
+
+
+def _run(args, out: Path, mine: list[Path]) -> int:
     from ..dataset import Dataset
     from ..debug import write_bundle
     from ..evaluation import evaluate, run_summary
@@ -56,16 +79,6 @@ def run(args) -> int:
     from ..presets import resolve
     from .eval import print_table
 
-    if args.samples < 1 or args.workers < 1:
-        print("bevclassic demo: error: --samples and --workers must be >= 1", file=sys.stderr)
-        return 2
-    out = check_out_dir(args.out)
-    mine = [out / n for n in _DEMO_PARTS]
-    strangers = sorted(p.name for p in out.iterdir() if p not in mine) if out.is_dir() else []
-    if strangers:  # the demo deletes and rewrites its parts: never inside someone else's folder
-        print(f"bevclassic demo: error: {out} holds files the demo did not write ({listing(strangers)}); "
-              f"pick an empty or new --out", file=sys.stderr)
-        return 2
     # its own parts only: a data/ without synth.json, an eval/ that is no run folder, a localize/
     # without bundle.json are someone's (a project's dataset), never deleted nor written into
     from .._io import check_own_folder
