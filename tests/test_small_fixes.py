@@ -67,7 +67,7 @@ def test_demo_fresh_rewrites_its_own_folder(tmp_path, capsys):
     marker.write_text("x")
     assert main(["demo", "--out", str(out), "--samples", "2", "--workers", "1", "-q", "--fresh"]) == 0
     assert not marker.exists()
-    assert sorted(p.name for p in out.iterdir()) == ["data", "eval", "localize"]
+    assert sorted(p.name for p in out.iterdir()) == [".demo.lock", "data", "eval", "localize"]  # the lock: an empty file
     assert len(read_predictions(out / "eval" / "predictions.jsonl")) == 2
 
 

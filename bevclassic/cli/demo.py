@@ -62,6 +62,20 @@ def run(args) -> int:
         print(f"bevclassic demo: error: {out} holds files the demo did not write ({listing(strangers)}); "
               f"pick an empty or new --out", file=sys.stderr)
         return 2
+    # its own parts only: a data/ without synth.json, an eval/ that is no run folder, a localize/
+    # without bundle.json are someone's (a project's dataset), never deleted nor written into
+    from .._io import check_own_folder
+    from ..errors import InputError
+    from ..evaluation import check_run_folder
+
+    try:
+        check_own_folder(out / "data", "synth.json", "synthetic dataset the demo wrote")
+        check_run_folder(out / "eval")
+        check_own_folder(out / "localize", "bundle.json", "localize bundle the demo wrote")
+    except InputError as e:
+        print(f"bevclassic demo: error: {e} (or another --out)", file=sys.stderr)
+        return 2
+
     from .._io import FolderLock
 
     out.mkdir(parents=True, exist_ok=True)
@@ -79,19 +93,6 @@ def _run(args, out: Path, mine: list[Path]) -> int:
     from ..presets import resolve
     from .eval import print_table
 
-    # its own parts only: a data/ without synth.json, an eval/ that is no run folder, a localize/
-    # without bundle.json are someone's (a project's dataset), never deleted nor written into
-    from .._io import check_own_folder
-    from ..errors import InputError
-    from ..evaluation import check_run_folder
-
-    try:
-        check_own_folder(out / "data", "synth.json", "synthetic dataset the demo wrote")
-        check_run_folder(out / "eval")
-        check_own_folder(out / "localize", "bundle.json", "localize bundle the demo wrote")
-    except InputError as e:
-        print(f"bevclassic demo: error: {e} (or another --out)", file=sys.stderr)
-        return 2
     if args.fresh:
         for p in mine:
             if p.is_dir():
