@@ -196,3 +196,44 @@ def test_a_second_demo_into_a_folder_a_demo_is_running_in_is_refused_and_the_fir
     assert len((out / "eval" / "predictions.jsonl").read_text().splitlines()) == 2
     assert json.loads((out / "eval" / "metrics.json").read_text())["splits"]["overall"]["n"] == 2
     assert main(argv) == 0  # once the first has finished, a demo re-runs there as before
+
+
+# --- GeoJSON: a GeometryCollection is read; an empty map says what was skipped -----------------------
+def _square(x0, y0, s):
+    return [[x0, y0], [x0 + s, y0], [x0 + s, y0 + s], [x0, y0 + s], [x0, y0]]
+
+
+def test_a_geojson_geometry_collection_is_read_member_by_member(tmp_path):
+    from bevclassic.vector import read_vector_map
+
+    gc = {"type": "GeometryCollection", "geometries": [
+        {"type": "Polygon", "coordinates": [_square(0, 0, 100)]},
+        {"type": "MultiPolygon", "coordinates": [[_square(200, 0, 50)]]},
+        {"type": "GeometryCollection", "geometries": [{"type": "Polygon", "coordinates": [_square(300, 0, 20)]}]},
+        {"type": "Point", "coordinates": [5, 5]}]}
+    fc = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "drivable_area"}, "geometry": gc}]}
+    p = tmp_path / "gc.geojson"
+    p.write_text(json.dumps(fc))
+    vm = read_vector_map(p, "geojson")
+    # before: "skipped 1 feature(s) of 'GeometryCollection geometry'" (QGIS / shapely write collections)
+    areas = sorted(round(f.geometry.area) for f in vm.features if f.cls == "drivable_area")
+    assert areas == [400, 2500, 10000], (areas, vm.notes)
+    assert any("skipped 1 feature(s) of 'Point geometry'" in n for n in vm.notes), vm.notes
+
+
+def test_a_map_with_nothing_drawable_says_what_it_skipped(tmp_path):
+    from bevclassic.vector import read_vector_map
+
+    fc = {"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"layer": "Drivable_Area"},
+         "geometry": {"type": "Polygon", "coordinates": [_square(0, 0, 100)]}},
+        {"type": "Feature", "properties": {"layer": "building"},
+         "geometry": {"type": "Polygon", "coordinates": [_square(0, 0, 10)]}}]}
+    p = tmp_path / "m.geojson"
+    p.write_text(json.dumps(fc))
+    with pytest.raises(InputError) as e:
+        read_vector_map(p, "geojson")
+    # before: only "the map has no features of any class in [...] (empty map)"
+    assert "empty map" in str(e.value) and "skipped 1 feature(s) of 'Drivable_Area'" in str(e.value)
+    assert "skipped 1 feature(s) of 'building'" in str(e.value)

@@ -130,9 +130,11 @@ class VectorMap:
 
     def __post_init__(self):
         feats = tuple(self.features)
-        if not feats:
+        if not feats:  # what the reader skipped says why (a class 'Drivable_Area', a building layer)
+            skipped = [n for n in self.notes if "skipped" in n]
             raise InputError("the map has no features of any class in "
-                             f"{list(CLASSES)} (empty map)", file=self.source or None)
+                             f"{list(CLASSES)} (empty map" + "".join(f"; {n}" for n in skipped) + ")",
+                             file=self.source or None)
         for f in feats:
             if f.cls not in CLASSES:
                 raise InputError(f"unknown class {f.cls!r} (known: {list(CLASSES)})",
