@@ -220,6 +220,8 @@ def test_a_geojson_geometry_collection_is_read_member_by_member(tmp_path):
     areas = sorted(round(f.geometry.area) for f in vm.features if f.cls == "drivable_area")
     assert areas == [400, 2500, 10000], (areas, vm.notes)
     assert any("skipped 1 feature(s) of 'Point geometry'" in n for n in vm.notes), vm.notes
+    (tmp_path / "onenorth_walkway.json").write_text(json.dumps(gc))  # a bare collection, its class by name
+    assert len(read_vector_map(tmp_path / "onenorth_walkway.json", "geojson").features) == 3
 
 
 def test_a_map_with_nothing_drawable_says_what_it_skipped(tmp_path):

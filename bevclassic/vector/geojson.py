@@ -1,7 +1,8 @@
 """GeoJSON vector maps: any layer named by a feature property.
 
 Accepted: a ``FeatureCollection``, a single ``Feature``, or a bare geometry
-(``Polygon``/``MultiPolygon`` with holes, ``LineString``/``MultiLineString``).
+(``Polygon``/``MultiPolygon`` with holes, ``LineString``/``MultiLineString``, a
+``GeometryCollection`` of them, read member by member).
 The class of a feature is ``properties[class_property]`` (default ``"layer"``),
 mapped through ``class_map`` (default: identity plus nuScenes/OSM-style aliases
 such as ``lane_divider`` -> ``divider``). Features of other classes are skipped and
@@ -83,11 +84,12 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         items = [(f"features[{i}]", f) for i, f in enumerate(feats)]
     elif d["type"] == "Feature":
         items = [("feature", d)]
-    elif d["type"] in _GEOMETRIES:
+    elif d["type"] in _GEOMETRIES or d["type"] == "GeometryCollection":
         items = [("geometry", {"type": "Feature", "geometry": d, "properties": {}})]
     else:
         raise InputError(f"unsupported GeoJSON type {d['type']!r}", file=path, key="type")
 
+    items = _collections_opened(items, path)
     project, how = _projector(d, items, path, wgs84)
     repairs: list[str] = []
     features = []
@@ -147,6 +149,30 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
     frame = f"geojson:{path.stem}" + (f":{project.name}" if project is not None else "")
     return VectorMap(tuple(features), frame=frame, source=src, repairs=tuple(repairs), notes=notes,
                      projection=proj)
+
+
+def _collections_opened(items, path: Path) -> list:
+    """Each member of a feature's GeometryCollection as a feature of its own (same properties, id
+    ``ID[j]``), nested collections too: they were skipped whole ("skipped 1 feature(s) of
+    'GeometryCollection geometry'"), and QGIS and shapely's make_valid write them."""
+    out = []
+    stack = list(reversed(items))
+    while stack:
+        key, feat = stack.pop()
+        g = feat.get("geometry") if isinstance(feat, Mapping) else None
+        if not isinstance(g, Mapping) or g.get("type") != "GeometryCollection":
+            out.append((key, feat))
+            continue
+        members = g.get("geometries")
+        if not isinstance(members, list):
+            raise InputError("must be a list of geometries", file=path, key=f"{key}.geometry.geometries")
+        props = feat.get("properties") or {}
+        fid = feat.get("id", props.get("id", key) if isinstance(props, Mapping) else key)
+        stack.extend(reversed([(f"{key}.geometry.geometries[{j}]",
+                                {"type": "Feature", "id": f"{fid}[{j}]", "properties": feat.get("properties"),
+                                 "geometry": m})
+                               for j, m in enumerate(members)]))
+    return out
 
 
 def _all_points(items) -> list:
