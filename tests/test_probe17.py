@@ -239,3 +239,32 @@ def test_a_map_with_nothing_drawable_says_what_it_skipped(tmp_path):
     # before: only "the map has no features of any class in [...] (empty map)"
     assert "empty map" in str(e.value) and "skipped 1 feature(s) of 'Drivable_Area'" in str(e.value)
     assert "skipped 1 feature(s) of 'building'" in str(e.value)
+
+
+# --- train-retriever: a --val that is also trained on, a training set given twice, are said --------
+def test_train_retriever_says_when_val_is_a_training_set_or_a_set_is_given_twice(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("torch")
+    import bevclassic.learned.train as train_mod
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=1, town_size_m=800.0)
+    write_dataset(tmp_path / "e", seed=34, samples=1, town_size_m=800.0)
+    seen = {}
+
+    def train(sets, *, val=None, **k):  # what the trainer was given; the training itself is not the point
+        seen["sets"], seen["val"] = [str(s.root) for s in sets], val
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "train", train)
+    monkeypatch.chdir(tmp_path)
+    base = ["train-retriever", "--out", "m.pt", "--epochs", "1", "--quiet"]
+    # before: "val loss ... top-1x1" of the training samples themselves, presented as the held-out score
+    assert main([*base, "d", "e", "--val", "./d/"]) == 130
+    err = capsys.readouterr().err
+    assert "--val ./d/ is also a training dataset" in err and "not held out" in err, err
+    assert main([*base, "d", "d/"]) == 130  # every sample twice as often as the other sets' ones
+    err = capsys.readouterr().err
+    assert "d/ is given twice" in err, err
+    assert main([*base, "d", "--val", "e"]) == 130
+    assert "note" not in capsys.readouterr().err

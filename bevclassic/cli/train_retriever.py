@@ -104,6 +104,17 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     train_sets = [Dataset(d, allow_outside=args.allow_outside_paths) for d in args.datasets]
     val = Dataset(args.val, allow_outside=args.allow_outside_paths) if args.val else None
+    import os
+
+    # the val scores of samples trained on read as held-out ones; a set given twice weighs double
+    real = [os.path.realpath(d) for d in args.datasets]
+    for i, d in enumerate(args.datasets):
+        if real.index(real[i]) < i:
+            print(f"bevclassic train-retriever: note: {d} is given twice (as {args.datasets[real.index(real[i])]}): "
+                  "its samples are drawn twice as often as the other datasets' ones", file=sys.stderr)
+    if args.val and os.path.realpath(args.val) in real:
+        print(f"bevclassic train-retriever: note: --val {args.val} is also a training dataset: its val scores "
+              "are of samples trained on, not held out", file=sys.stderr)
     progress = None
     if not args.quiet:
         from tqdm import tqdm
