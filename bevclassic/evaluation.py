@@ -361,10 +361,11 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
     Parameters
     ----------
-    dataset_dir : path of a format-v1 dataset.
+    dataset_dir : path of a format-v1 dataset (or a :class:`~bevclassic.dataset.Dataset`).
     out : run folder (created; a non-empty folder that is not a run folder is refused).
     config : mapping for :class:`~bevclassic.localizer.LocalizerConfig` (already resolved,
-        e.g. by :func:`bevclassic.presets.resolve`); None = the CLI's default preset.
+        e.g. by :func:`bevclassic.presets.resolve`), or a :class:`~bevclassic.localizer.Localizer`
+        (its config); None = the CLI's default preset.
     label : preset name recorded in config.json and the report (default: the default
         preset's name without ``config``, else "custom").
     workers : processes; 1 runs in this process. At most the CPUs available (more are
@@ -393,6 +394,15 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         default_label, config = resolve(None)
         label = label or default_label
+    # what a test suite has at hand: its bc.Dataset ("expected str, bytes or os.PathLike object, not
+    # Dataset") and its bc.Localizer ("expected a mapping of options, got <...Localizer object at 0x...>")
+    if isinstance(dataset_dir, Dataset):
+        allow_outside_paths = allow_outside_paths or dataset_dir.allow_outside
+        dataset_dir = dataset_dir.root
+    if isinstance(config, Localizer):
+        config = config.config.to_mapping()
+    if not isinstance(plots, bool):  # plots="no" drew them
+        raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
     if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
         raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
                           f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")

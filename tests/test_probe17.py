@@ -268,3 +268,23 @@ def test_train_retriever_says_when_val_is_a_training_set_or_a_set_is_given_twice
     assert "d/ is given twice" in err, err
     assert main([*base, "d", "--val", "e"]) == 130
     assert "note" not in capsys.readouterr().err
+
+
+# --- bc.evaluate with a Dataset or a Localizer (what a test suite has at hand), plots="no" ------------
+def test_evaluate_takes_a_dataset_object_and_a_localizer_and_refuses_a_plots_string(tmp_path):
+    import bevclassic as bc
+    from bevclassic.errors import ConfigError
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=1, town_size_m=800.0)
+    ds = bc.Dataset(tmp_path / "d")
+    # before: "TypeError: expected str, bytes or os.PathLike object, not Dataset"; and "localizer: expected a
+    # mapping of options, got <bevclassic.localizer.Localizer object at 0x...>"
+    run = bc.evaluate(ds, tmp_path / "r", bc.Localizer(bc.preset("accurate")), plots=False)
+    assert run.metrics["splits"]["overall"]["n"] == 1
+    rec = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert rec["preset"] == "accurate" and rec["dataset"] == str((tmp_path / "d").resolve())
+    assert rec["localizer"] == bc.Localizer(bc.preset("accurate")).config.to_mapping()
+    with pytest.raises(ConfigError, match="plots must be True or False, got 'no'"):  # it drew them ('no' is truthy)
+        bc.evaluate(ds, tmp_path / "r2", plots="no")
+    assert not (tmp_path / "r2").exists()
