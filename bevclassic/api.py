@@ -23,6 +23,11 @@ __all__ = ["localize", "as_query", "as_map"]
 
 
 def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
+    import os
+
+    if isinstance(a, (str, os.PathLike)):  # was "expected an (H, W) uint8 bitmask ..., got shape ()"
+        raise ValueError(f"{what}: got the file path {str(a)!r}; pass the array: read a bitmask PNG with "
+                         "cv2.imread(path, cv2.IMREAD_UNCHANGED) (a dataset's samples: bc.Dataset)")
     arr = np.asarray(a)
     if arr.ndim == 2:
         if arr.dtype != np.uint8:

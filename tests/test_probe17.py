@@ -288,3 +288,19 @@ def test_evaluate_takes_a_dataset_object_and_a_localizer_and_refuses_a_plots_str
     with pytest.raises(ConfigError, match="plots must be True or False, got 'no'"):  # it drew them ('no' is truthy)
         bc.evaluate(ds, tmp_path / "r2", plots="no")
     assert not (tmp_path / "r2").exists()
+
+
+# --- bc.localize with a file path for the query or the map: named as a path, not "shape ()" ---------
+def test_localize_given_a_png_path_says_to_read_it_not_shape_empty(tmp_path):
+    import bevclassic as bc
+
+    bits = np.zeros((400, 400), np.uint8)
+    with pytest.raises(ValueError) as e:
+        bc.localize("queries/q.png", bits, resolution=0.5, bounds=(0, 0, 200, 200))
+    # before: "query: expected an (H, W) uint8 bitmask or a (C, H, W) stack, got shape ()"
+    assert "query: got the file path 'queries/q.png'" in str(e.value) and "cv2.imread" in str(e.value)
+    from pathlib import Path
+
+    with pytest.raises(ValueError) as e:
+        bc.localize(np.zeros((200, 200), np.uint8), Path("maps/town.png"), resolution=0.5, bounds=(0, 0, 200, 200))
+    assert "map: got the file path 'maps/town.png'" in str(e.value)
