@@ -181,6 +181,10 @@ def listing(names: Sequence[str], most: int = 5) -> str:
     return ", ".join(names[:most]) + (" ..." if len(names) > most else "")
 
 
+#: the lock of a command's own output folder (localize's bundle, bev's), by marker: held while it writes
+OWN_FOLDER_LOCKS = {"bundle.json": ".localize.lock", "bev.json": ".bev.lock"}
+
+
 def check_own_folder(path: str | Path, marker: str, what: str) -> None:
     """Refuse an existing, non-empty folder without ``marker`` (the file a command writes
     last): the command's files would overwrite someone's (composite.png, bev.png, ...) or
@@ -188,7 +192,8 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
     path = Path(path)
     if not path.is_dir() or (path / marker).is_file():
         return
-    entries = sorted(p.name for p in path.iterdir())
+    lock = OWN_FOLDER_LOCKS.get(marker)  # alone, it is a run of ours stopped before it wrote anything
+    entries = sorted(p.name for p in path.iterdir() if p.name != lock)
     if entries:
         raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {listing(entries)}); "
                          "use a new or empty folder", file=path)

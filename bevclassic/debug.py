@@ -35,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_write_text, check_own_folder, listed_files, remove_stale, writing_own_folder
+from ._io import (OWN_FOLDER_LOCKS, FolderLock, atomic_write_text, check_own_folder, listed_files,
+                  remove_stale, writing_own_folder)
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, fit, heat,
@@ -277,11 +278,14 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     check_own_folder(out, "bundle.json", "localize bundle")
     earlier = listed_files(out, "bundle.json")
     out.mkdir(parents=True, exist_ok=True)
-    sample = dataset[sample_id]
-    result = localizer.localize_sample(dataset, sample, reuse_window=False)
-    files: dict[str, str] = {}
-    with writing_own_folder(out, "bundle.json", earlier, _BUNDLE_PICTURES, files, sample=sample_id):
-        return _write_bundle(dataset, sample, sample_id, localizer, result, out, earlier, files, config_record)
+    # one writer per bundle folder: two localize runs into one --out interleaved their pictures
+    with FolderLock(out, name=OWN_FOLDER_LOCKS["bundle.json"]):
+        sample = dataset[sample_id]
+        result = localizer.localize_sample(dataset, sample, reuse_window=False)
+        files: dict[str, str] = {}
+        with writing_own_folder(out, "bundle.json", earlier, _BUNDLE_PICTURES, files, sample=sample_id):
+            return _write_bundle(dataset, sample, sample_id, localizer, result, out, earlier, files,
+                                 config_record)
 
 
 #: the pictures every bundle may hold (besides its debug_<stage>_<key>.png)

@@ -304,3 +304,38 @@ def test_localize_given_a_png_path_says_to_read_it_not_shape_empty(tmp_path):
     with pytest.raises(ValueError) as e:
         bc.localize(np.zeros((200, 200), np.uint8), Path("maps/town.png"), resolution=0.5, bounds=(0, 0, 200, 200))
     assert "map: got the file path 'maps/town.png'" in str(e.value)
+
+
+# --- two localize (or bev) runs into one bundle folder at once: the second is refused ---------------
+def test_a_second_localize_into_a_bundle_folder_being_written_is_refused(tmp_path, monkeypatch):
+    import bevclassic.debug as debug
+    from bevclassic._io import FolderLockedError
+    from bevclassic.config import parse_overrides
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    root = tmp_path / "ds"
+    make_planted_dataset(root, n=2, seed=2)
+    ds = Dataset(root)
+    loc = Localizer(resolve(None, parse_overrides([v for v in PLANTED_SET if v != "--set"]))[1])
+    out = tmp_path / "b"
+    real_tile, second = debug.tile, {}
+
+    def tile(panels):  # the first run, between its pictures: a second one starts into the same folder
+        if not second:
+            second["started"] = True
+            try:
+                debug.write_bundle(ds, "s001", loc, out)
+                second["result"] = "wrote"
+            except FolderLockedError as e:
+                second["result"] = str(e)
+        return real_tile(panels)
+
+    monkeypatch.setattr(debug, "tile", tile)
+    b = debug.write_bundle(ds, "s000", loc, out)
+    # before: both wrote query.png, window.png, composite.png, bundle.json into one folder, interleaved
+    assert "in use by another run" in second["result"] and f"pid {os.getpid()}" in second["result"], second
+    assert b["sample"] == "s000" and json.loads((out / "bundle.json").read_text())["sample"] == "s000"

@@ -139,7 +139,8 @@ def _load_input(args):
 
 
 def run(args) -> int:
-    from .._io import check_out_dir, check_own_folder, listed_files, remove_stale, writing_own_folder
+    from .._io import (OWN_FOLDER_LOCKS, FolderLock, check_out_dir, check_own_folder, listed_files, remove_stale,
+                       writing_own_folder)
     from ..config import parse_overrides
 
     out = check_out_dir(args.out)
@@ -158,8 +159,9 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     files: list[str] = []
     # bev.json says "incomplete" while the pictures are written: a run stopped halfway left the earlier
-    # sweep's bev.json beside this one's bev.png
-    with writing_own_folder(out, "bev.json", earlier, _BEV_PICTURES, files, source=str(args.source), id=name):
+    # sweep's bev.json beside this one's bev.png; one writer per folder (two runs interleaved)
+    with FolderLock(out, name=OWN_FOLDER_LOCKS["bev.json"]), \
+            writing_own_folder(out, "bev.json", earlier, _BEV_PICTURES, files, source=str(args.source), id=name):
         summary = _write(args, out, inputs, name, seg, result, cpu_s, files)
     remove_stale(out, earlier, files)  # e.g. an earlier sample's camera pictures beside a lidar-only BEV
     bev = result.raster
