@@ -339,3 +339,31 @@ def test_a_second_localize_into_a_bundle_folder_being_written_is_refused(tmp_pat
     # before: both wrote query.png, window.png, composite.png, bundle.json into one folder, interleaved
     assert "in use by another run" in second["result"] and f"pid {os.getpid()}" in second["result"], second
     assert b["sample"] == "s000" and json.loads((out / "bundle.json").read_text())["sample"] == "s000"
+
+
+# --- dataset from-map: a name too long for the file system is refused before the map is read --------
+def test_from_map_refuses_a_name_whose_query_files_the_file_system_cannot_hold(tmp_path, capsys, monkeypatch):
+    import bevclassic.vector as vector
+    from bevclassic.cli import main
+
+    read = {}
+
+    def read_vector_map(*a, **k):  # reading a city map takes minutes: this check comes first
+        read["map"] = a
+        raise InputError("read")
+
+    monkeypatch.setattr(vector, "read_vector_map", read_vector_map)
+    src = tmp_path / "m.geojson"
+    src.write_text("{}")
+    name = "a" * 240  # a 240-byte name: the map (244 bytes) fits, NAME_00000_valid.png (256) does not
+    assert main(["dataset", "from-map", str(src), "--samples", "2", "--out", str(tmp_path / "o"),
+                 "--name", name]) == 2
+    err = capsys.readouterr().err
+    # before: the map was read and rendered, then "could not write o/queries/aaa..._00000.png" (and a partial
+    # dataset was left)
+    assert "--name" in err and "longer than the 255 bytes" in err and "Traceback" not in err, err
+    assert "map" not in read and not (tmp_path / "o").exists()
+    long_map = tmp_path / ("b" * 240 + ".json")  # no --name: the map file's stem names the files
+    long_map.write_text("{}")
+    assert main(["dataset", "from-map", str(long_map), "--samples", "2", "--out", str(tmp_path / "o")]) == 2
+    assert "the map file's name" in capsys.readouterr().err and "map" not in read

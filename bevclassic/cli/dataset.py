@@ -60,6 +60,31 @@ def add_arguments(p):
             sp.add_argument("--copy-sensors", action="store_true", help="copy sensor files instead of symlinking")
 
 
+def _name_too_long(args) -> str | None:
+    """Why the longest file from-map writes (``queries/NAME_00041_h2_valid.png``) cannot be created
+    in --out, if it cannot: a 240-byte --name failed with "could not write ..." after the map was
+    read and rendered (minutes for a city), leaving a partial dataset."""
+    import os
+    from pathlib import Path
+
+    name = args.name if args.name is not None else Path(args.map).stem  # as build_from_map names them
+    longest = (f"{name.split('/')[-1]}_{args.samples - 1:05d}" + (f"_h{args.frames - 2}" if args.frames > 1 else "")
+               + "_valid.png")
+    folder = Path(args.out).absolute()
+    while not folder.is_dir() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        limit = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError, AttributeError):  # not known there: the write says it
+        return None
+    n = len(os.fsencode(longest))
+    if n <= limit:
+        return None
+    what = "--name" if args.name is not None else f"the map file's name ({Path(args.map).name}, used as --name)"
+    return (f"{what} makes query files such as {longest[:40]}...{longest[-16:]} of {n} bytes, longer than the "
+            f"{limit} bytes a file name may have in {folder}; give a shorter --name")
+
+
 def run(args) -> int:
     from tqdm import tqdm
 
@@ -109,6 +134,10 @@ def run(args) -> int:
                 except ValueError as e:
                     print(f"bevclassic dataset from-map: error: {e}", file=sys.stderr)
                     return 2
+            too_long = _name_too_long(args)
+            if too_long:
+                print(f"bevclassic dataset from-map: error: {too_long}", file=sys.stderr)
+                return 2
             vmap = read_vector_map(args.map, args.format)
             if vmap.repairs:
                 print(f"{len(vmap.repairs)} geometry repair(s) in {args.map} (see from_map.json)", file=sys.stderr)
