@@ -381,6 +381,10 @@ class Dataset:
         seen: dict[str, int] = {}
         path = self.root / "samples.jsonl"
         if not path.exists() and (self.root / PARTIAL_SAMPLES).exists():
+            holder = _writing_now(self.root)
+            if holder is not None:  # "did not finish: run it again with --overwrite" put a second writer on it
+                raise DatasetError(f"file not found; {PARTIAL_SAMPLES} is there: the dataset is being written now "
+                                   f"({holder}); wait for that command to finish", file=path)
             raise DatasetError(f"file not found; {PARTIAL_SAMPLES} is there: the command that wrote this dataset "
                                "did not finish (interrupted?); run it again (with --overwrite)", file=path)
         for line, obj in read_jsonl(path):
@@ -829,6 +833,21 @@ def inner_file_name(name: str, what: str) -> str:
         raise ValueError(f"{what} {name!r} must name a file inside the dataset's folder "
                          f"(names joined by '/', none of them '..' or '.', not absolute, no '\\')")
     return name
+
+
+def _writing_now(root: Path) -> str | None:
+    """Who holds ``root``'s :data:`WRITE_LOCK` (a :class:`DatasetWriter` running now), or None."""
+    from ._io import FolderLock, FolderLockedError, _describe
+
+    if not (root / WRITE_LOCK).is_file() or (root / WRITE_LOCK).is_symlink():
+        return None
+    try:
+        FolderLock(root, name=WRITE_LOCK).release()
+    except FolderLockedError as e:
+        return _describe(e.holder)
+    except (OSError, InputError):  # a read-only copy of a dataset: no writer can be running in it
+        return None
+    return None
 
 
 #: samples.jsonl while a DatasetWriter writes it: renamed when the writer closes without an error,

@@ -367,3 +367,23 @@ def test_from_map_refuses_a_name_whose_query_files_the_file_system_cannot_hold(t
     long_map.write_text("{}")
     assert main(["dataset", "from-map", str(long_map), "--samples", "2", "--out", str(tmp_path / "o")]) == 2
     assert "the map file's name" in capsys.readouterr().err and "map" not in read
+
+
+# --- a dataset read while its build runs: "being written now", not "did not finish: --overwrite" -----
+def test_reading_a_dataset_while_it_is_written_says_so_not_that_its_build_did_not_finish(tmp_path):
+    from bevclassic.dataset import Dataset, DatasetWriter
+    from bevclassic.errors import DatasetError
+
+    d = tmp_path / "d"
+    w = DatasetWriter(d)
+    w.add_sample({"id": "a", "map": "maps/m.png", "query": "queries/a.png"})
+    with pytest.raises(DatasetError) as e:  # `bevclassic eval d` while `bevclassic synth --out d` runs
+        Dataset(d)
+    # before: "the command that wrote this dataset did not finish (interrupted?); run it again (with
+    # --overwrite)": the advice that put a second writer onto the running one
+    assert "being written now" in str(e.value) and f"pid {os.getpid()}" in str(e.value), str(e.value)
+    assert "--overwrite" not in str(e.value)
+    w._f.close()  # the build dies (the lock goes with its process)
+    w._release()
+    with pytest.raises(DatasetError, match="did not finish"):
+        Dataset(d)
