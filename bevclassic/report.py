@@ -229,19 +229,30 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``)."""
     # by position, not by name: two runs of one name (runs/a/fast, runs/b/fast) were one entry, and a
     # --limit run beside a full one went without the note
-    by_ds: dict[str, list[tuple[str, object]]] = {}
-    for name, _, rec in runs:
-        by_ds.setdefault(str(rec.get("dataset", "?")), []).append((name, rec.get("limit")))
+    by_ds: dict[str, list[tuple[str, object, object]]] = {}
+    for name, m, rec in runs:
+        by_ds.setdefault(str(rec.get("dataset", "?")), []).append((name, rec.get("limit"), _covered(m)))
     notes = []
     if len(by_ds) > 1:
-        parts = "; ".join(f"{', '.join(n for n, _ in named)}: {ds}" for ds, named in by_ds.items())
+        parts = "; ".join(f"{', '.join(n for n, _, _ in named)}: {ds}" for ds, named in by_ds.items())
         notes.append(f"the runs are of different datasets ({parts}): their rows are not a paired comparison")
     for ds, named in by_ds.items():
-        if len({limit for _, limit in named}) > 1:
-            parts = "; ".join(f"{n}: {'all' if v is None else f'limit {v}'}" for n, v in named)
+        # a limit covers the first samples of samples.jsonl: runs that scored as many cover the same ones
+        # (a --limit at or past the dataset's size is every sample, not "different samples")
+        covered = {c for _, _, c in named}
+        differ = len(covered) > 1 if None not in covered else len({limit for _, limit, _ in named}) > 1
+        if differ:
+            parts = "; ".join(f"{n}: {'all' if v is None else f'limit {v}'}" for n, v, _ in named)
             notes.append(f"the runs of {ds} cover different samples ({parts}): their rows are not a paired "
                          f"comparison")
     return notes
+
+
+def _covered(m: dict) -> int | None:
+    """How many samples of its dataset a run's metrics.json covers (scored and unscored), or None."""
+    n, u = m.get("n_samples"), m.get("n_unscored", 0)
+    ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (n, u))
+    return n + u if ok else None
 
 
 def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overall") -> str:

@@ -387,3 +387,23 @@ def test_reading_a_dataset_while_it_is_written_says_so_not_that_its_build_did_no
     w._release()
     with pytest.raises(DatasetError, match="did not finish"):
         Dataset(d)
+
+
+# --- eval-compare: a --limit at or past the dataset's size covers the same samples -------------------
+def test_eval_compare_gives_no_different_samples_note_for_a_limit_that_covers_every_sample(tmp_path, capsys):
+    import bevclassic as bc
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=2, town_size_m=800.0)
+    for name, limit in (("all", None), ("big", 10 ** 6), ("two", 2), ("one", 1)):
+        bc.evaluate(tmp_path / "d", tmp_path / name, limit=limit, plots=False)
+    capsys.readouterr()
+    # before: "the runs of d cover different samples (all: all; big: limit 1000000; two: limit 2)": they
+    # are the same two samples, a paired comparison
+    runs = [str(tmp_path / n) for n in ("all", "big", "two")]
+    assert main(["eval-compare", *runs]) == 0
+    assert "cover different samples" not in capsys.readouterr().err
+    assert main(["eval-compare", *runs, str(tmp_path / "one")]) == 0
+    err = capsys.readouterr().err
+    assert "cover different samples" in err and "one: limit 1" in err, err
