@@ -338,6 +338,10 @@ def sample_paths(s: "Sample") -> list[tuple[str, str]]:
     return out
 
 
+#: ids searched for the closest one to an unknown id (difflib: ~1.5 s over 100,000 ids, once per error)
+_ID_HINT_MAX = 100_000
+
+
 class UnknownSampleError(DatasetError, KeyError):
     """``dataset[sample_id]`` for an id that samples.jsonl does not hold (a KeyError too)."""
 
@@ -443,8 +447,16 @@ class Dataset:
         try:
             return self._by_id[sample_id]
         except KeyError:
-            raise UnknownSampleError(f"no sample with id {sample_id!r}", file=self.root / "samples.jsonl",
-                                     key="id") from None
+            pass
+        if isinstance(sample_id, int) and not isinstance(sample_id, bool):  # ds[0]: a test author's first guess
+            hint = f"; ids are strings (the sample at index {sample_id} is dataset.samples[{sample_id}])"
+        else:  # a typo of a field engineer: as the config keys' "did you mean"
+            import difflib
+
+            ids = list(self._by_id) if len(self._by_id) <= _ID_HINT_MAX else []
+            close = difflib.get_close_matches(str(sample_id), ids, n=1, cutoff=0.8)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise UnknownSampleError(f"no sample with id {sample_id!r}{hint}", file=self.root / "samples.jsonl", key="id")
 
     @property
     def classes(self) -> tuple[str, ...]:

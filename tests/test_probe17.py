@@ -407,3 +407,21 @@ def test_eval_compare_gives_no_different_samples_note_for_a_limit_that_covers_ev
     assert main(["eval-compare", *runs, str(tmp_path / "one")]) == 0
     err = capsys.readouterr().err
     assert "cover different samples" in err and "one: limit 1" in err, err
+
+
+# --- a sample id a digit short (or an index) names the closest id -----------------------------------
+def test_an_unknown_sample_id_names_the_closest_one_and_an_index_says_ids_are_strings(tmp_path, capsys):
+    import bevclassic as bc
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=2, town_size_m=800.0)
+    # before: "no sample with id 'synth33_0001'" and nothing more (a field engineer's typo)
+    assert main(["localize", str(tmp_path / "d"), "--id", "synth33_0001", "--out", str(tmp_path / "b")]) == 1
+    assert "no sample with id 'synth33_0001'; did you mean 'synth33_00001'?" in capsys.readouterr().err
+    with pytest.raises(KeyError) as e:
+        bc.Dataset(tmp_path / "d")[0]  # a test author's first guess
+    assert "ids are strings" in str(e.value) and "samples[0]" in str(e.value), str(e.value)
+    with pytest.raises(KeyError) as e:
+        bc.Dataset(tmp_path / "d")["nothing like it"]
+    assert "did you mean" not in str(e.value)
