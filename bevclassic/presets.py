@@ -100,7 +100,8 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     """Preset name, JSON file or mapping of options -> (label, mapping with ``overrides`` deep-merged).
 
     The JSON file holds localizer options (as ``eval/presets/*.json``) or is a run folder's
-    ``config.json``, whose resolved localizer (and preset name) it takes. A mapping is such
+    ``config.json``, whose resolved localizer (and preset name) it takes; a run folder stands for
+    its ``config.json``. A mapping is such
     options itself (``bc.preset("accurate")``, maybe edited), labelled "custom".
 
     The mapping is checked by building a :class:`~bevclassic.localizer.LocalizerConfig`,
@@ -115,8 +116,15 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     elif not isinstance(name_or_file, (str, os.PathLike)):
         raise ConfigError(f"a preset is a name ({', '.join(PRESETS)}), a JSON file or a mapping of localizer "
                           f"options, got {type(name_or_file).__name__} {name_or_file!r:.40}")
-    elif os.fspath(name_or_file).endswith(".json"):  # a str or a Path
+    elif os.fspath(name_or_file).endswith(".json") or (os.fspath(name_or_file) not in PRESETS
+                                                        and Path(name_or_file).is_dir()):  # a str or a Path
+        # (a built-in name wins over a folder of that name: runs/<x>/fast is a common run folder name)
         path = Path(name_or_file)
+        if path.is_dir():  # a run folder (what one has at hand to reproduce it): "unknown preset 'runs/x'"
+            if not (path / "config.json").is_file():
+                raise ConfigError(f"preset {path} is a folder that holds no config.json: a preset is a name "
+                                  f"({', '.join(PRESETS)}), a JSON file or an eval run folder")
+            path = path / "config.json"
         if not path.is_file():
             raise ConfigError(f"preset file not found: {path}")
         base = load_config_json(path)

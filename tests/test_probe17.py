@@ -425,3 +425,34 @@ def test_an_unknown_sample_id_names_the_closest_one_and_an_index_says_ids_are_st
     with pytest.raises(KeyError) as e:
         bc.Dataset(tmp_path / "d")["nothing like it"]
     assert "did you mean" not in str(e.value)
+
+
+# --- --preset RUN_FOLDER (a researcher reproducing a run) takes its config.json ---------------------
+def test_a_run_folder_as_preset_reproduces_that_run(tmp_path, capsys):
+    import bevclassic as bc
+    from bevclassic.cli import main
+    from bevclassic.errors import ConfigError
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=1, town_size_m=800.0)
+    bc.evaluate(tmp_path / "d", tmp_path / "r", bc.preset("accurate"), plots=False)
+    # before: "unknown preset 'r' (available: fast, accurate, ...)" (README: a run's config.json works as
+    # --preset DIR/config.json; the folder is what one has at hand)
+    for given in (tmp_path / "r", f"{tmp_path / 'r'}/"):
+        assert resolve(given) == resolve(tmp_path / "r" / "config.json")
+    assert resolve(tmp_path / "r")[0] == "accurate"
+    with pytest.raises(ConfigError, match="holds no config.json"):
+        resolve(tmp_path / "d")  # a folder that is no run folder
+    (tmp_path / "r").rename(tmp_path / "fast")  # a run folder named like a preset: the name means the preset
+    import os as _os
+
+    cwd = _os.getcwd()
+    _os.chdir(tmp_path)
+    try:
+        assert resolve("fast") == resolve(None) and resolve("fast/") == resolve(tmp_path / "fast" / "config.json")
+    finally:
+        _os.chdir(cwd)
+    assert main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r2"), "--preset", str(tmp_path / "fast"),
+                 "-q", "--no-plots"]) == 0
+    assert json.loads((tmp_path / "r2" / "config.json").read_text())["preset"] == "accurate"
