@@ -456,3 +456,17 @@ def test_a_run_folder_as_preset_reproduces_that_run(tmp_path, capsys):
     assert main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r2"), "--preset", str(tmp_path / "fast"),
                  "-q", "--no-plots"]) == 0
     assert json.loads((tmp_path / "r2" / "config.json").read_text())["preset"] == "accurate"
+
+
+# --- a plain OSM extract read as Lanelet2: say what it looks like, not only "empty map" ---------------
+def test_a_plain_osm_file_read_as_lanelet2_names_the_osm_format(tmp_path):
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / "roads.osm"
+    p.write_text("<?xml version='1.0'?><osm version='0.6'><node id='1' lat='49.0' lon='8.4'/>"
+                 "<node id='2' lat='49.0' lon='8.402'/><way id='10'><nd ref='1'/><nd ref='2'/>"
+                 "<tag k='highway' v='residential'/></way></osm>")
+    with pytest.raises(InputError) as e:  # `map render roads.osm --format lanelet2`
+        read_vector_map(p, "lanelet2")
+    # before: "the map has no features of any class in [...] (empty map)"
+    assert "1 ways tagged highway=" in str(e.value) and "--format osm" in str(e.value), str(e.value)

@@ -176,6 +176,8 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
                                       dash_m=_DASH if dashed else None, source=src))
         elif wtype == "zebra_marking":
             features.append(make_line(way_xy(wid, key), id=key, cls="ped_crossing", width_m=0.5, source=src))
+        elif wtype is None and "highway" in tags:  # an OpenStreetMap way: a plain extract read as Lanelet2
+            skip("ways tagged highway= (OpenStreetMap roads: read them with --format osm)")
     if deleted:
         skipped["elements deleted in the editor (action=delete / visible=false)"] = deleted
     notes = tuple(f"skipped {n} {k}" for k, n in sorted(skipped.items()))
