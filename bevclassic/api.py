@@ -36,6 +36,14 @@ def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
             raise ValueError(f"{what}: the bitmask sets bits above the {len(classes)} classes {tuple(classes)}")
         return decode_bitmask(arr, len(classes))
     if arr.ndim == 3:
+        if arr.shape[0] != len(classes) and arr.shape[-1] == len(classes):  # channels last (an image library's)
+            raise ValueError(f"{what}: got an (H, W, C) array of shape {arr.shape}; a stack is (C, H, W), one "
+                             f"layer per class: pass np.moveaxis(a, -1, 0)")
+        if arr.shape[0] != len(classes) and arr.shape[-1] in (3, 4) and arr.dtype == np.uint8:
+            # cv2.imread(png) without the flag: the bitmask in every colour channel
+            raise ValueError(f"{what}: got an (H, W, {arr.shape[-1]}) array of shape {arr.shape}: a colour image? "
+                             "A bitmask PNG read by cv2.imread without cv2.IMREAD_UNCHANGED comes as 3 channels; "
+                             "read it with cv2.imread(path, cv2.IMREAD_UNCHANGED) (one uint8 channel)")
         if arr.shape[0] != len(classes):
             raise ValueError(f"{what}: a (C, H, W) stack needs C = {len(classes)} layers (one per class of "
                              f"{tuple(classes)}), got {arr.shape[0]}")

@@ -470,3 +470,28 @@ def test_a_plain_osm_file_read_as_lanelet2_names_the_osm_format(tmp_path):
         read_vector_map(p, "lanelet2")
     # before: "the map has no features of any class in [...] (empty map)"
     assert "1 ways tagged highway=" in str(e.value) and "--format osm" in str(e.value), str(e.value)
+
+
+# --- bc.localize with a bitmask PNG read as colour (cv2.imread without IMREAD_UNCHANGED), or HWC -------
+def test_localize_names_a_bitmask_read_as_colour_and_a_channels_last_stack(tmp_path):
+    import cv2
+
+    import bevclassic as bc
+    from conftest import REPO
+
+    png = str(REPO / "maps" / "demo_town.png")
+    bounds = json.loads((REPO / "maps" / "demo_town.json").read_text())["bounds"]
+    bits = cv2.imread(png, cv2.IMREAD_UNCHANGED)
+    town = bc.as_map(bits, resolution=0.5, bounds=bounds)
+    query = bc.render_query(town, bc.Pose2D(301.0, 272.0, 1.2)).to_bitmask()
+    colour = cv2.imread(png)  # the README's call without the flag: (1200, 1200, 3), the bits in each channel
+    with pytest.raises(ValueError) as e:
+        bc.localize(query, colour, resolution=0.5, bounds=bounds)
+    # before: "map: a (C, H, W) stack needs C = 6 layers (one per class of (...)), got 1200"
+    assert "map: got an (H, W, 3) array" in str(e.value) and "cv2.IMREAD_UNCHANGED" in str(e.value), str(e.value)
+    hwc = np.moveaxis(bc.render_query(town, bc.Pose2D(301.0, 272.0, 1.2)).layers, 0, -1)  # (200, 200, 6)
+    with pytest.raises(ValueError) as e:
+        bc.localize(hwc, bits, resolution=0.5, bounds=bounds)
+    assert "query: got an (H, W, C) array of shape (200, 200, 6)" in str(e.value) and "np.moveaxis" in str(e.value)
+    assert bc.localize(np.moveaxis(hwc, -1, 0), bits, resolution=0.5, bounds=bounds,
+                       window=(50, 50, 550, 550)).ok  # as the message says
