@@ -342,6 +342,12 @@ def render_query(map_raster: MapRaster, pose: Pose2D, frame: EgoFrame | None = N
 
     Pixels that fall outside the map are marked invalid.
     """
+    # a tuple pose or a bitmask array failed deep inside ("'tuple' object has no attribute 'matrix'")
+    if not isinstance(map_raster, MapRaster):
+        raise TypeError(f"map must be a bc.MapRaster, got {type(map_raster).__name__}: build it with "
+                        "bc.as_map(bits, resolution=..., bounds=...)")
+    if not isinstance(pose, Pose2D):
+        raise TypeError(f"pose must be a bc.Pose2D(x, y, yaw), got {type(pose).__name__} {pose!r:.60}")
     frame = frame or EgoFrame.square(QUERY_M, map_raster.resolution)
     # float32 layers, their warp and the validity mask
     check_raster_size(frame.shape, len(map_raster.classes) + 1, 8.0, what="BEV query")

@@ -495,3 +495,18 @@ def test_localize_names_a_bitmask_read_as_colour_and_a_channels_last_stack(tmp_p
     assert "query: got an (H, W, C) array of shape (200, 200, 6)" in str(e.value) and "np.moveaxis" in str(e.value)
     assert bc.localize(np.moveaxis(hwc, -1, 0), bits, resolution=0.5, bounds=bounds,
                        window=(50, 50, 550, 550)).ok  # as the message says
+
+
+# --- bc.render_query with a tuple pose or a bitmask array: named, not an AttributeError ----------------
+def test_render_query_names_a_pose_or_map_of_the_wrong_type():
+    import bevclassic as bc
+
+    bits = np.ones((400, 400), np.uint8)
+    town = bc.as_map(bits, resolution=0.5, bounds=(0, 0, 200, 200))
+    # before: "AttributeError: 'tuple' object has no attribute 'matrix'" / "... 'numpy.ndarray' object has no
+    # attribute 'resolution'"
+    with pytest.raises(TypeError, match=r"pose must be a bc.Pose2D\(x, y, yaw\), got tuple"):
+        bc.render_query(town, (100.0, 100.0, 0.0))
+    with pytest.raises(TypeError, match=r"map must be a bc.MapRaster, got ndarray.*bc.as_map"):
+        bc.render_query(bits, bc.Pose2D(100.0, 100.0, 0.0))
+    assert bc.render_query(town, bc.Pose2D(100.0, 100.0, 0.0)).valid.all()
