@@ -334,9 +334,11 @@ def _drop_lines(path: Path, ids: set[str]) -> None:
     atomic_write_bytes(path, b"".join(kept))
 
 
-def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict) -> dict[str, int]:
+def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
+               outcome: str = "nothing was localized") -> dict[str, int]:
     """Stop before any work when the segmenter cannot run on the samples (a dataset without
-    sensors under ``--preset fusion``); returns {segmenter used: samples}."""
+    sensors under ``--preset fusion``); returns {segmenter used: samples}. ``validate --preset``
+    runs the same check (``outcome``: what the refusal means there)."""
     from .segmentation.auto import plan
 
     name = cfg["segmenter"]["name"]
@@ -344,7 +346,7 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict) -> dict[str, i
     if lacking:
         first = lacking[0]
         raise DatasetError(f"segmenter '{name}' needs {needs}, which {len(lacking)} of {len(samples)} "
-                           f"sample(s) lack (first: id {first.id!r}); nothing was localized. Pick a "
+                           f"sample(s) lack (first: id {first.id!r}); {outcome}. Pick a "
                            f"segmenter that fits the data, e.g. --set segmenter.name=auto",
                            file=ds.root / "samples.jsonl", line=first.line, key="sensors")
     return counts

@@ -510,3 +510,20 @@ def test_render_query_names_a_pose_or_map_of_the_wrong_type():
     with pytest.raises(TypeError, match=r"map must be a bc.MapRaster, got ndarray.*bc.as_map"):
         bc.render_query(bits, bc.Pose2D(100.0, 100.0, 0.0))
     assert bc.render_query(town, bc.Pose2D(100.0, 100.0, 0.0)).valid.all()
+
+
+# --- validate --preset lidar on a dataset without lidar: eval refuses it, so validate says so -----------
+def test_validate_with_a_preset_whose_segmenter_the_samples_cannot_feed_is_invalid(tmp_path, capsys):
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=33, samples=2, town_size_m=800.0)  # queries only, no sensors
+    d = str(tmp_path / "d")
+    # before: "format v1, valid", while `eval d --preset lidar` refused every sample before localizing
+    assert main(["validate", d, "--preset", "lidar"]) == 1
+    err = capsys.readouterr().err
+    assert "key 'sensors'" in err and "segmenter 'lidar' needs sensors.lidar, which 2 of 2 sample(s) lack" in err
+    assert "nothing was localized" not in err and "eval with this config would localize nothing" in err, err
+    assert main(["validate", d, "--preset", "lidar", "--json"]) == 1
+    assert json.loads(capsys.readouterr().out)["valid"] is False
+    assert main(["validate", d]) == 0  # the default preset's auto segmenter takes the queries

@@ -43,9 +43,17 @@ def run(args) -> int:
     except ConfigError as e:
         print(f"bevclassic validate: error: {e}", file=sys.stderr)
         return 2
-    _, errors, summary = validate_dataset(args.dataset, deep=not args.shallow,
-                                          allow_outside=args.allow_outside_paths,
-                                          query_resolutions_m=resolutions)
+    ds, errors, summary = validate_dataset(args.dataset, deep=not args.shallow,
+                                           allow_outside=args.allow_outside_paths,
+                                           query_resolutions_m=resolutions)
+    if ds is not None:  # eval's own check: `validate --preset lidar` said valid where eval refused every sample
+        from ..errors import DatasetError
+        from ..evaluation import _preflight
+
+        try:
+            _preflight(ds, ds.samples, config, outcome="eval with this config would localize nothing")
+        except DatasetError as e:
+            errors.append(str(e))
     if args.json:  # one machine-readable report, valid or not (every error: the list is in memory anyway)
         report = {"valid": not errors, "errors": errors, "warnings": summary.get("warnings", [])}
         report.update((k, v) for k, v in summary.items() if k not in report)
