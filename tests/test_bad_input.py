@@ -271,7 +271,9 @@ PROBES = [
     ("coarse_resolution 3 m, validate", lambda r: None, "validate --set retriever.options.coarse_resolution=3", 1,
      [f"{S}:1", "key 'query'", "whole multiple of 3 m"]),
     ("query 150 x 120, lidar preset", both(image("queries/s0.png", Q150), image("queries/s0_prev.png", Q150)),
-     "validate --preset lidar", 0, []),
+     # the lidar preset reads no query (no size error), but these samples have no lidar: eval refuses them,
+     # and so does validate since probe17
+     "validate --preset lidar", 1, ["key 'sensors'", "segmenter 'lidar' needs sensors.lidar"]),
     ("validate --preset nope", lambda r: None, "validate --preset nope", 2, ["unknown preset 'nope'"]),
     ("validate --set NaN", lambda r: None, "validate --set retriever.options.fine_resolution=NaN", 2,
      ["retriever[pyramid].fine_resolution: nan is out of range"]),
