@@ -19,11 +19,12 @@ import pytest
 from bevclassic import mapindex as MI
 from bevclassic._io import FolderLock, FolderLockedError
 from bevclassic.cli import main
-from bevclassic.dataset import Dataset, DatasetWriter, Sample
+from bevclassic.dataset import DatasetWriter, Sample
 from bevclassic.geometry import EgoFrame, Pose2D
 from bevclassic.raster import render_query
 from bevclassic.retrieval.pyramid import PyramidRetriever
 
+from test_index_cache import _dataset
 from test_retrieval import toy_town
 
 fifo = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs here")
@@ -177,15 +178,6 @@ def test_an_index_lock_follows_a_link_as_it_always_did(tmp_path):
 @pytest.fixture(scope="module")
 def town():
     return toy_town(seed=5, size_m=200.0)
-
-
-def _dataset(root, town):
-    with DatasetWriter(root, classes=town.classes, grid_cells=4) as w:
-        rel = w.add_map("town", town)
-        pose = Pose2D(101.0, 98.0, 0.7)
-        qrel, _ = w.write_query("q0", render_query(town, pose, EgoFrame((120, 120), 0.5)))
-        w.add_sample(Sample(id="q0", map=rel, window=(40.0, 40.0, 160.0, 160.0), pose=pose, query=qrel))
-    return Dataset(root)
 
 
 def test_the_store_serves_a_built_index_memory_mapped_and_keeps_it_when_the_save_fails(tmp_path, town, monkeypatch):
