@@ -39,6 +39,10 @@ SETS = {
     "lidar (simulated) noisy": ("synth-lidar", "noisy", (121,), 30, "lidar"),
     "fusion (simulated) noisy": ("synth-fusion", "noisy", (122,), 10, "fusion"),
     "AV2 real sweeps": ("av2", "real", tuple(range(100, 110)), 2, "lidar"),
+    # the goals' sets again, larger (session 17): 120 / 100 / 120 queries leave a few points of sampling noise
+    "synthetic noisy, 400": ("synth", "noisy", tuple(range(120, 130)), 40, "fast"),
+    "synthetic hard, 160": ("synth", "hard", (130, 131, 132, 133), 40, "fast"),
+    "real-map noisy, 120": ("realmaps", "noisy", (1001,), 30, "fast"),
 }
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 
