@@ -56,6 +56,10 @@ SETS = {
         ("onenorth_hard_s2", "nuscenes-onenorth", "hard", 2, 8, 1),
         ("holland_hard_s2", "nuscenes-hollandvillage", "hard", 2, 8, 1),
         ("karlsruhe_hard_s2", "lanelet2-karlsruhe", "hard", 2, 8, 1),
+        # session 17: single-frame synthetic rows were 80 noisy and 65 hard of the 397
+        *[(f"synth_noisy_s{s}", "synth", "noisy", s, 40, 1) for s in range(50, 58)],
+        ("synth_hard_s58", "synth", "hard", 58, 40, 1),
+        ("synth_hard_s59", "synth", "hard", 59, 40, 1),
     ],
     "lidar": [
         ("lidar_noisy_s21", "synth-lidar", "noisy", 21, 35, 1),
