@@ -527,3 +527,26 @@ def test_validate_with_a_preset_whose_segmenter_the_samples_cannot_feed_is_inval
     assert main(["validate", d, "--preset", "lidar", "--json"]) == 1
     assert json.loads(capsys.readouterr().out)["valid"] is False
     assert main(["validate", d]) == 0  # the default preset's auto segmenter takes the queries
+
+
+# --- fix17: the review's findings (/work/wt/review17_findings.md) ---------------------------------------
+def test_geometry_collection_errors_name_the_path_in_the_file(tmp_path):
+    from bevclassic.vector import read_vector_map
+
+    def key_of(doc, name="m.geojson"):
+        p = tmp_path / name
+        p.write_text(json.dumps(doc))
+        with pytest.raises(InputError) as e:
+            read_vector_map(p, "geojson", default_class="drivable_area")
+        return e.value.key
+
+    assert key_of({"type": "GeometryCollection", "geometries": 3}) == "geometries"
+    assert key_of({"type": "GeometryCollection", "geometries": [{"type": "Polygon", "coordinates": []}]}) \
+        == "geometries[0].coordinates"
+    nested = {"type": "GeometryCollection", "geometries": [{"type": "GeometryCollection", "geometries": {}}]}
+    assert key_of({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {}, "geometry": nested}]}) == "features[0].geometry.geometries[0].geometries"
+    assert key_of({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"dashed": "yes"}, "geometry": {"type": "GeometryCollection", "geometries": [
+            {"type": "LineString", "coordinates": [[0, 0], [1, 1]]}]}}]}) == "features[0].properties.dashed"
+    assert key_of({"type": "Polygon", "coordinates": []}) == "coordinates"

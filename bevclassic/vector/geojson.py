@@ -81,11 +81,11 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
             raise InputError("must be a list", file=path, key="features")
         if not feats:
             raise InputError("the FeatureCollection is empty", file=path, key="features")
-        items = [(f"features[{i}]", f) for i, f in enumerate(feats)]
+        items = [(f"features[{i}]", f, f"features[{i}].geometry") for i, f in enumerate(feats)]
     elif d["type"] == "Feature":
-        items = [("feature", d)]
+        items = [("feature", d, "geometry")]
     elif d["type"] in _GEOMETRIES or d["type"] == "GeometryCollection":
-        items = [("geometry", {"type": "Feature", "geometry": d, "properties": {}})]
+        items = [("geometry", {"type": "Feature", "geometry": d, "properties": {}}, "")]  # a bare one: top level
     else:
         raise InputError(f"unsupported GeoJSON type {d['type']!r}", file=path, key="type")
 
@@ -94,9 +94,9 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
     repairs: list[str] = []
     features = []
     skipped: dict[str, int] = {}
-    for key, feat in items:
+    for key, feat, gkey in items:  # gkey: where the feature's geometry is in the file ("" for a bare one)
         if not isinstance(feat, Mapping) or not isinstance(feat.get("geometry"), Mapping):
-            raise InputError("a Feature needs a geometry object", file=path, key=f"{key}.geometry")
+            raise InputError("a Feature needs a geometry object", file=path, key=_at(gkey, "") or "geometry")
         props = feat.get("properties") or {}
         if not isinstance(props, Mapping):
             raise InputError(f"must be an object (or null), got {type(props).__name__}", file=path,
@@ -120,7 +120,7 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
             skipped[f"{gtype} geometry"] = skipped.get(f"{gtype} geometry", 0) + 1
             continue
         if not isinstance(coords, list) or not coords:
-            raise InputError("empty geometry", file=path, key=f"{key}.geometry.coordinates")
+            raise InputError("empty geometry", file=path, key=_at(gkey, "coordinates"))
         if project is not None:
             coords = project(coords)
         if gtype in ("Polygon", "MultiPolygon"):
@@ -128,7 +128,7 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
             for j, rings in enumerate(polys):
                 pid = fid if gtype == "Polygon" else f"{fid}[{j}]"
                 if not isinstance(rings, list) or not rings:
-                    raise InputError("polygon without rings", file=path, key=f"{key}.geometry.coordinates[{j}]")
+                    raise InputError("polygon without rings", file=path, key=_at(gkey, f"coordinates[{j}]"))
                 f = make_area(rings[0], rings[1:], id=pid, cls=cls, source=src, repairs=repairs)
                 if f is not None:
                     features.append(f)
@@ -151,26 +151,30 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                      projection=proj)
 
 
+def _at(gkey: str, sub: str) -> str:
+    """The key of ``sub`` inside the geometry at ``gkey`` ("" for the file's top level)."""
+    return f"{gkey}.{sub}" if gkey and sub else gkey or sub
+
+
 def _collections_opened(items, path: Path) -> list:
     """Each member of a feature's GeometryCollection as a feature of its own (same properties, id
-    ``ID[j]``), nested collections too: they were skipped whole ("skipped 1 feature(s) of
-    'GeometryCollection geometry'"), and QGIS and shapely's make_valid write them."""
+    ``ID[j]``; its geometry's key ``...geometries[j]``), nested collections too: they were skipped whole
+    ("skipped 1 feature(s) of 'GeometryCollection geometry'"), and QGIS and shapely's make_valid write them."""
     out = []
     stack = list(reversed(items))
     while stack:
-        key, feat = stack.pop()
+        key, feat, gkey = stack.pop()
         g = feat.get("geometry") if isinstance(feat, Mapping) else None
         if not isinstance(g, Mapping) or g.get("type") != "GeometryCollection":
-            out.append((key, feat))
+            out.append((key, feat, gkey))
             continue
         members = g.get("geometries")
         if not isinstance(members, list):
-            raise InputError("must be a list of geometries", file=path, key=f"{key}.geometry.geometries")
+            raise InputError("must be a list of geometries", file=path, key=_at(gkey, "geometries"))
         props = feat.get("properties") or {}
         fid = feat.get("id", props.get("id", key) if isinstance(props, Mapping) else key)
-        stack.extend(reversed([(f"{key}.geometry.geometries[{j}]",
-                                {"type": "Feature", "id": f"{fid}[{j}]", "properties": feat.get("properties"),
-                                 "geometry": m})
+        stack.extend(reversed([(key, {"type": "Feature", "id": f"{fid}[{j}]", "properties": feat.get("properties"),
+                                      "geometry": m}, _at(gkey, f"geometries[{j}]"))
                                for j, m in enumerate(members)]))
     return out
 
@@ -185,7 +189,7 @@ def _all_points(items) -> list:
             for x in c:
                 if isinstance(x, list):
                     collect(x)
-    for _, feat in items:
+    for _, feat, _ in items:
         g = feat.get("geometry") if isinstance(feat, Mapping) else None
         if isinstance(g, Mapping) and isinstance(g.get("coordinates"), list):
             collect(g["coordinates"])
