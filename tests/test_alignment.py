@@ -426,18 +426,20 @@ def test_last_level_along_road_finds_the_known_pose_from_a_slid_one(scene):
 
 
 def test_bench_fine_corridor_counts_a_replacement_only_past_the_margin():
-    """eval/bench_fine.py's corridor tally: a miss whose corridor best is the truth and beats the
-    answer by 0.02 is fixed at margins below 0.02, a hit whose corridor best lies far off and beats it
-    by 0.004 is broken at margin 0 only; a record without a probe keeps its answer."""
+    """eval/bench_fine.py's corridor tally: misses whose corridor best is the truth and beats the answer
+    by 0.0201 / 0.0199 are fixed at margins up to 0.02 / 0.01 (either side of 0.02, not at it: a gain
+    equal to the margin would be decided by float rounding), a hit whose corridor best lies far off and
+    beats it by 0.004 is broken at margin 0 only; a record without a probe keeps its answer."""
     from _eval_modules import load_eval
 
     bench = load_eval("bench_fine")
-    recs = [{"final": {"err": 15.0}, "corridor": {"answer_score": 0.80, "best_score": 0.82, "best_err": 0.2}},
+    recs = [{"final": {"err": 15.0}, "corridor": {"answer_score": 0.80, "best_score": 0.8201, "best_err": 0.2}},
+            {"final": {"err": 12.0}, "corridor": {"answer_score": 0.80, "best_score": 0.8199, "best_err": 0.1}},
             {"final": {"err": 0.3}, "corridor": {"answer_score": 0.90, "best_score": 0.904, "best_err": 30.0}},
             {"final": {"err": 0.5}}, {"final": None}]
     got = {m: (h, f, b) for m, h, f, b in bench.corridor_counts(recs)}
-    assert got[0.0] == (2, 1, 1) and got[0.005] == (3, 1, 0) and got[0.01] == (3, 1, 0)
-    assert got[0.02] == (2, 0, 0) and got[0.03] == (2, 0, 0)
+    assert got[0.0] == (3, 2, 1) and got[0.005] == (4, 2, 0) and got[0.01] == (4, 2, 0)
+    assert got[0.02] == (3, 1, 0) and got[0.03] == (2, 0, 0)
 
 
 def test_bench_fine_tells_a_search_loss_from_a_score_loss(scene):
