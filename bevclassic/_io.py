@@ -270,6 +270,13 @@ def remove_stale(folder: str | Path, earlier: set[str], now) -> None:
         (Path(folder) / name).unlink(missing_ok=True)
 
 
+def first_spellings(paths: Sequence[str | Path]) -> list[int]:
+    """For each of ``paths``, the index of the first one naming the same file or folder (by realpath):
+    one folder given twice under another spelling (r and r/, ./r, its absolute path, a link to it)."""
+    first: dict[str, int] = {}
+    return [first.setdefault(os.path.realpath(p), i) for i, p in enumerate(paths)]
+
+
 def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be written as a file: not a folder, and its
     folder (or the nearest existing parent of it) writable. Raises :class:`InputError`."""

@@ -33,12 +33,12 @@ def run(args) -> int:
         except InputError as e:
             print(f"bevclassic eval-compare: error: {e}", file=sys.stderr)
             return 1
-    import os
+    from .._io import first_spellings
 
     # one folder under two spellings (r and r/, ./r, its absolute path, a link to it) was two rows of one
     # run: told apart only by name, the names differed
-    real = [os.path.realpath(r) for r in args.runs]
-    twice = sorted({r for r, p in zip(args.runs, real) if real.count(p) > 1})
+    first = first_spellings(args.runs)
+    twice = sorted({r for r, f in zip(args.runs, first) if first.count(f) > 1})
     if twice:
         print(f"bevclassic eval-compare: error: a run folder is given twice ({', '.join(twice)})", file=sys.stderr)
         return 2

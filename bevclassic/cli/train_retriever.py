@@ -104,15 +104,15 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     train_sets = [Dataset(d, allow_outside=args.allow_outside_paths) for d in args.datasets]
     val = Dataset(args.val, allow_outside=args.allow_outside_paths) if args.val else None
-    import os
+    from .._io import first_spellings
 
     # the val scores of samples trained on read as held-out ones; a set given twice weighs double
-    real = [os.path.realpath(d) for d in args.datasets]
+    first = first_spellings([*args.datasets, args.val or ""])
     for i, d in enumerate(args.datasets):
-        if real.index(real[i]) < i:
-            print(f"bevclassic train-retriever: note: {d} is given twice (as {args.datasets[real.index(real[i])]}): "
+        if first[i] < i:
+            print(f"bevclassic train-retriever: note: {d} is given twice (as {args.datasets[first[i]]}): "
                   "its samples are drawn twice as often as the other datasets' ones", file=sys.stderr)
-    if args.val and os.path.realpath(args.val) in real:
+    if args.val and first[-1] < len(args.datasets):
         print(f"bevclassic train-retriever: note: --val {args.val} is also a training dataset: its val scores "
               "are of samples trained on, not held out", file=sys.stderr)
     progress = None
