@@ -275,11 +275,13 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     Returns the bundle's JSON content (also written to ``out/bundle.json``).
     """
     out = Path(out)
-    check_own_folder(out, "bundle.json", "localize bundle")
-    earlier = listed_files(out, "bundle.json")
+    check_own_folder(out, "bundle.json", "localize bundle")  # before the folder and its lock are made
     out.mkdir(parents=True, exist_ok=True)
-    # one writer per bundle folder: two localize runs into one --out interleaved their pictures
+    # one writer per bundle folder: two localize runs into one --out interleaved their pictures; the
+    # earlier run's list of files is read (and they are removed) only under the lock
     with FolderLock(out, name=OWN_FOLDER_LOCKS["bundle.json"]):
+        check_own_folder(out, "bundle.json", "localize bundle")
+        earlier = listed_files(out, "bundle.json")
         sample = dataset[sample_id]
         result = localizer.localize_sample(dataset, sample, reuse_window=False)
         files: dict[str, str] = {}

@@ -530,6 +530,52 @@ def test_validate_with_a_preset_whose_segmenter_the_samples_cannot_feed_is_inval
 
 
 # --- fix17: the review's findings (/work/wt/review17_findings.md) ---------------------------------------
+def _two_sweeps(tmp_path):
+    rng = np.random.default_rng(0)
+    for name in ("a", "c"):
+        pts = rng.uniform(-20, 20, (500, 4)).astype(np.float32)
+        pts[:, 2] = 0.0
+        pts[:, 3] = 0.5
+        pts.tofile(tmp_path / f"{name}.bin")
+
+
+def test_a_second_bev_into_a_folder_being_written_is_refused_before_it_builds_its_bev(tmp_path, monkeypatch,
+                                                                                       capsys):
+    import bevclassic.cli.bev as bev
+    from bevclassic.cli import main
+
+    _two_sweeps(tmp_path)
+    out = tmp_path / "o"
+    argv = ["--format", "kitti_bin", "-q", "--out", str(out)]
+    import bevclassic.registry as registry
+
+    real_create, real_write, built, second = registry.create, bev._write, [], {}
+
+    def create(*a, **k):
+        seg = real_create(*a, **k)
+        build = seg.build
+
+        def counted(inputs):
+            built.append(inputs.sensors["lidar"])
+            return build(inputs)
+        object.__setattr__(seg, "build", counted)
+        return seg
+
+    def write(*a, **k):  # the first run, writing its pictures: a second one starts into the same folder
+        if not second:
+            second["rc"] = main(["bev", str(tmp_path / "c.bin"), *argv])
+            second["err"] = capsys.readouterr().err
+        return real_write(*a, **k)
+
+    monkeypatch.setattr(registry, "create", create)
+    monkeypatch.setattr(bev, "_write", write)
+    assert main(["bev", str(tmp_path / "a.bin"), *argv]) == 0
+    # before: the second loaded c.bin and built its BEV, and was refused only then
+    assert second["rc"] == 1 and "in use by another run" in second["err"], second
+    assert f"pid {os.getpid()}" in second["err"] and built == ["a.bin"], built
+    assert json.loads((out / "bev.json").read_text())["id"] == "a"
+
+
 def test_geometry_collection_errors_name_the_path_in_the_file(tmp_path):
     from bevclassic.vector import read_vector_map
 

@@ -144,26 +144,29 @@ def run(args) -> int:
     from ..config import parse_overrides
 
     out = check_out_dir(args.out)
-    check_own_folder(out, "bev.json", "bev output folder")
-    earlier = listed_files(out, "bev.json")
-    inputs, name = _load_input(args)
+    check_own_folder(out, "bev.json", "bev output folder")  # before the folder and its lock are made
+    inputs, name = _load_input(args)  # the arguments checked (no folder made for a wrong one); read below
     options = parse_overrides(args.set)
     if args.history is not None:
         options["max_history"] = args.history
     from ..registry import create
 
     seg = create("segmenter", "lidar", options)
-    t0 = time.process_time()
-    result = seg.build(inputs)
-    cpu_s = time.process_time() - t0
     out.mkdir(parents=True, exist_ok=True)
-    files: list[str] = []
-    # bev.json says "incomplete" while the pictures are written: a run stopped halfway left the earlier
-    # sweep's bev.json beside this one's bev.png; one writer per folder (two runs interleaved)
-    with FolderLock(out, name=OWN_FOLDER_LOCKS["bev.json"]), \
-            writing_own_folder(out, "bev.json", earlier, _BEV_PICTURES, files, source=str(args.source), id=name):
-        summary = _write(args, out, inputs, name, seg, result, cpu_s, files)
-    remove_stale(out, earlier, files)  # e.g. an earlier sample's camera pictures beside a lidar-only BEV
+    # one writer per folder (two runs interleaved), taken before the BEV is built: a second run is refused
+    # at once, and reads the earlier run's list of files (and removes them) only while no other writes them
+    with FolderLock(out, name=OWN_FOLDER_LOCKS["bev.json"]):
+        check_own_folder(out, "bev.json", "bev output folder")
+        earlier = listed_files(out, "bev.json")
+        t0 = time.process_time()
+        result = seg.build(inputs)
+        cpu_s = time.process_time() - t0
+        files: list[str] = []
+        # bev.json says "incomplete" while the pictures are written: a run stopped halfway left the earlier
+        # sweep's bev.json beside this one's bev.png
+        with writing_own_folder(out, "bev.json", earlier, _BEV_PICTURES, files, source=str(args.source), id=name):
+            summary = _write(args, out, inputs, name, seg, result, cpu_s, files)
+        remove_stale(out, earlier, files)  # e.g. an earlier sample's camera pictures beside a lidar-only BEV
     bev = result.raster
     if not args.quiet:
         print(f"bev       {name}: {result.n_points} points, {cpu_s * 1000:.0f} ms CPU")
