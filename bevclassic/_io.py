@@ -18,7 +18,7 @@ from typing import Any, Sequence
 from .errors import BevError, InputError
 
 __all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
-           "FolderLock", "FolderLockedError", "LOCK_FILE", "open_lock", "take_lock"]
+           "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
 
 def _json_int(text: str) -> int | float:
@@ -193,6 +193,12 @@ def listing(names: Sequence[str], most: int = 5) -> str:
 OWN_FOLDER_LOCKS = {"bundle.json": ".localize.lock", "bev.json": ".bev.lock"}
 
 
+def entries_besides_locks(folder: Path) -> list[str]:
+    """The names in ``folder`` besides the commands' lock files (:data:`LOCK_NAMES`): an empty lock is
+    left by every run of a locking command, even one stopped before it wrote anything."""
+    return sorted(p.name for p in folder.iterdir() if p.name not in LOCK_NAMES)
+
+
 def check_own_folder(path: str | Path, marker: str, what: str) -> None:
     """Refuse an existing, non-empty folder without ``marker`` (the file a command writes
     last): the command's files would overwrite someone's (composite.png, bev.png, ...) or
@@ -200,8 +206,7 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
     path = Path(path)
     if not path.is_dir() or (path / marker).is_file():
         return
-    lock = OWN_FOLDER_LOCKS.get(marker)  # alone, it is a run of ours stopped before it wrote anything
-    entries = sorted(p.name for p in path.iterdir() if p.name != lock)
+    entries = entries_besides_locks(path)
     if entries:
         raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {listing(entries)}); "
                          "use a new or empty folder", file=path)
@@ -291,6 +296,13 @@ def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
 
 # --- file locks: one writer per folder, and the index cache's locks (mapindex.index_lock) ----------
 LOCK_FILE = "run.lock"
+#: a dataset's, while a :class:`~bevclassic.dataset.DatasetWriter` writes it; a demo's --out, while it runs
+WRITE_LOCK, DEMO_LOCK = ".write.lock", ".demo.lock"
+#: every lock file a command holds on its folder while it runs (an empty file after), and whose it is:
+#: the one list the emptiness checks ignore (a folder holding only a stopped run's lock is empty)
+LOCK_NAMES = {LOCK_FILE: "a run folder's lock", WRITE_LOCK: "a dataset's write lock",
+              DEMO_LOCK: "a demo folder's lock", OWN_FOLDER_LOCKS["bundle.json"]: "a localize bundle's lock",
+              OWN_FOLDER_LOCKS["bev.json"]: "a bev folder's lock"}
 
 
 class FolderLockedError(BevError):
@@ -361,8 +373,50 @@ def take_lock(fd, *, exclusive: bool = True, wait: bool = False) -> bool:
     return True
 
 
+def lock_holder(path: str | Path) -> dict | None:
+    """What the holder of the :class:`FolderLock` file ``path`` recorded (``{}`` if nothing), or None when
+    no process holds it (or there is no such file). Read-only: opened for reading and probed with a
+    shared lock taken without waiting, so that a reader never writes into the folder it reads (nor needs
+    the right to) and a writer starting meanwhile is not refused in the reader's name.
+
+    Raises :class:`InputError` naming the file for a link, a folder or anything but a regular file there."""
+    path = Path(path)
+    what = LOCK_NAMES.get(path.name, "a folder's lock")
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOFOLLOW", 0))
+    except FileNotFoundError:
+        return None
+    except OSError:
+        if path.is_symlink():
+            raise InputError(f"is a symbolic link (to {os.readlink(path)}); {what} is a plain file: remove the link",
+                             file=path) from None
+        raise
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise InputError(f"is a folder; {what} is a plain file: remove it", file=path)
+        if not stat.S_ISREG(mode):
+            raise InputError(f"is not a regular file (a FIFO or a device); {what} is a plain file: remove it",
+                             file=path)
+        if take_lock(fd, exclusive=False):
+            return None
+        return _read_holder(fd)
+    finally:
+        os.close(fd)  # closing drops the shared lock
+
+
+def _read_holder(fd: int) -> dict:
+    try:
+        raw = os.pread(fd, 65536, 0)
+        d = json.loads(raw.decode("utf-8")) if raw.strip() else {}
+        return d if isinstance(d, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
 class FolderLock:
-    """An exclusive ``fcntl.flock`` on ``FOLDER/run.lock``, held while the object is open.
+    """An exclusive ``fcntl.flock`` on ``FOLDER/NAME`` (one of :data:`LOCK_NAMES`: a run folder's
+    ``run.lock``, a dataset's ``.write.lock`` ...), held while the object is open.
 
     The lock file records the holder (pid, host, start time, command). The kernel drops a
     flock when its process dies, however it dies, so a lock file whose lock can be taken
@@ -371,8 +425,9 @@ class FolderLock:
     across hosts depends on the file system). The file is emptied, not deleted, on release (deleting would let two late
     arrivals lock two different files).
 
-    Use as a context manager or call :meth:`release`. Raises :class:`FolderLockedError`
-    at once (no waiting) when a live process holds it.
+    Use as a context manager or call :meth:`release` (an object collected unreleased releases it:
+    an unclosed :class:`~bevclassic.dataset.DatasetWriter` kept its folder locked until the process
+    exited). Raises :class:`FolderLockedError` at once (no waiting) when a live process holds it.
     """
 
     def __init__(self, folder: str | Path, *, name: str = LOCK_FILE):
@@ -380,7 +435,9 @@ class FolderLock:
 
         self.path = Path(folder) / name
         self.took_over: dict | None = None
-        self._fd: int | None = open_lock(self.path, what="a run folder's lock")
+        self._fd: int | None = None
+        self._pid = os.getpid()
+        self._fd = open_lock(self.path, what=LOCK_NAMES.get(name, "a folder's lock"))
         try:
             taken = take_lock(self._fd)
         except BaseException:
@@ -391,8 +448,7 @@ class FolderLock:
             holder = self._read()
             os.close(self._fd)
             self._fd = None
-            raise FolderLockedError(f"{self.path.parent} is in use by another run ({_describe(holder)}); "
-                                    f"wait for it to finish or use another folder", holder)
+            raise FolderLockedError(self.busy_message(self.path.parent, holder), holder)
         old = self._read()
         if old:
             self.took_over = old
@@ -402,13 +458,12 @@ class FolderLock:
         os.pwrite(self._fd, (json.dumps(me) + "\n").encode("utf-8"), 0)
         os.fsync(self._fd)
 
+    @staticmethod
+    def busy_message(folder: Path, holder: dict) -> str:
+        return f"{folder} is in use by another run ({_describe(holder)}); wait for it to finish or use another folder"
+
     def _read(self) -> dict:
-        try:
-            raw = os.pread(self._fd, 65536, 0)
-            d = json.loads(raw.decode("utf-8")) if raw.strip() else {}
-            return d if isinstance(d, dict) else {}
-        except (OSError, ValueError):
-            return {}
+        return _read_holder(self._fd)
 
     @property
     def took_over_text(self) -> str | None:
@@ -435,6 +490,17 @@ class FolderLock:
         fcntl.flock(self._fd, fcntl.LOCK_UN)
         os.close(self._fd)
         self._fd = None
+
+    def __del__(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            if os.getpid() == self._pid:
+                self.release()
+            else:  # a forked child's copy: unlocking (or emptying) the shared file would free its parent's lock
+                os.close(self._fd)
+        except Exception:  # at interpreter exit (modules gone): closing the descriptor drops the flock anyway
+            pass
 
     def __enter__(self) -> "FolderLock":
         return self

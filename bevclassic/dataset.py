@@ -26,7 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import json_loads, listing, load_json
+from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import SearchGrid
@@ -849,24 +849,20 @@ def inner_file_name(name: str, what: str) -> str:
 
 def _writing_now(root: Path) -> str | None:
     """Who holds ``root``'s :data:`WRITE_LOCK` (a :class:`DatasetWriter` running now), or None."""
-    from ._io import FolderLock, FolderLockedError, _describe
+    from ._io import _describe, lock_holder
 
-    if not (root / WRITE_LOCK).is_file() or (root / WRITE_LOCK).is_symlink():
-        return None
     try:
-        FolderLock(root, name=WRITE_LOCK).release()
-    except FolderLockedError as e:
-        return _describe(e.holder)
-    except (OSError, InputError):  # a read-only copy of a dataset: no writer can be running in it
+        holder = lock_holder(root / WRITE_LOCK)  # read-only: a reader writes nothing into what it reads
+    except (OSError, InputError):  # unreadable, or a link / FIFO there: no DatasetWriter's lock
         return None
-    return None
+    return None if holder is None else _describe(holder)
 
 
 #: samples.jsonl while a DatasetWriter writes it: renamed when the writer closes without an error,
 #: so that a build killed halfway leaves no dataset that validates with part of its samples
 PARTIAL_SAMPLES = "samples.jsonl.part"
-#: the lock a :class:`DatasetWriter` holds on its folder while it writes (an empty file after)
-WRITE_LOCK = ".write.lock"
+#: the lock a :class:`DatasetWriter` holds on its folder while it writes (an empty file after):
+#: :data:`bevclassic._io.WRITE_LOCK`, one of the commands' lock files (:data:`bevclassic._io.LOCK_NAMES`)
 
 
 class DatasetWriter:
@@ -888,6 +884,7 @@ class DatasetWriter:
 
         self.root = Path(root)
         self.header = DatasetHeader(tuple(classes), int(grid_cells))
+        # before the lock file is made (never in someone's folder), and a running build named (read-only)
         self.check_target(self.root, overwrite=overwrite)
         self.root.mkdir(parents=True, exist_ok=True)
         # one writer per dataset folder, held until close: `synth --out d --overwrite` beside a running
@@ -917,12 +914,14 @@ class DatasetWriter:
         root = Path(root)
         if not root.is_dir():
             return
-        if (root / WRITE_LOCK).is_file() and not (root / WRITE_LOCK).is_symlink():
-            # a build running now: said before this one does any work, not "did not finish: --overwrite"
-            # (the advice that put a second writer onto the first)
-            from ._io import FolderLock
+        from ._io import FolderLock, FolderLockedError, lock_holder
 
-            FolderLock(root, name=WRITE_LOCK).release()
+        # a build running now: said before this one does any work, not "did not finish: --overwrite"
+        # (the advice that put a second writer onto the first); a link, FIFO or folder named like the
+        # lock, before the town or map is built (the writer refuses it)
+        holder = lock_holder(root / WRITE_LOCK)
+        if holder is not None:
+            raise FolderLockedError(FolderLock.busy_message(root, holder), holder)
         DatasetWriter._check_contents(root, overwrite)
 
     @staticmethod
@@ -934,7 +933,7 @@ class DatasetWriter:
         if (root / PARTIAL_SAMPLES).exists():
             raise FileExistsError(f"{root} holds a dataset whose writing did not finish ({PARTIAL_SAMPLES}); "
                                   "replace it with --overwrite (overwrite=True)")
-        entries = sorted(p.name for p in root.iterdir() if p.name != WRITE_LOCK)
+        entries = entries_besides_locks(root)
         if entries:
             raise FileExistsError(f"{root} is not empty and holds no dataset (it holds {listing(entries)}); "
                                   "use a new or empty folder" + (" (--overwrite replaces a dataset only)"
@@ -988,6 +987,16 @@ class DatasetWriter:
         if self._lock is not None:
             self._lock.release()
             self._lock = None
+
+    def __del__(self) -> None:
+        # never closed (user code raised between DatasetWriter(...) and close()): unfinished, it stays
+        # samples.jsonl.part; the folder's lock goes now, not when the process exits
+        f = getattr(self, "_f", None)
+        try:
+            if f is not None and not f.closed:
+                f.close()
+        finally:
+            self._lock = None  # FolderLock.__del__ releases it (only in the process that took it, not a fork)
 
     def __enter__(self):
         return self

@@ -48,7 +48,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ._io import LOCK_FILE, FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, listing
+from ._io import FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, listing
 from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
@@ -278,7 +278,7 @@ def check_run_folder(out: str | Path) -> None:
     out = Path(out)
     if not out.is_dir():
         return
-    entries = sorted(p.name for p in out.iterdir() if p.name != LOCK_FILE)
+    entries = entries_besides_locks(out)  # a lock file alone is a run (of any command) stopped before it wrote
     if entries and not _is_run_folder(out):
         raise InputError(f"folder is not empty and is not a bevclassic run folder (no {CONFIG_FILE} of a "
                          f"run, no {PREDICTIONS_FILE}; it holds {listing(entries)}); use a new or empty folder",

@@ -29,8 +29,9 @@ def test_a_second_dataset_writer_on_a_folder_being_written_is_refused_naming_the
     err = capsys.readouterr().err
     assert "in use by another run" in err and f"pid {os.getpid()}" in err and "Traceback" not in err
     # without --overwrite the advice was "replace it with --overwrite": a second writer onto the first
-    assert main(["synth", "--out", str(d), "--samples", "1", "--town-size", "800", "-q"]) != 0
-    assert "--overwrite" not in capsys.readouterr().err
+    assert main(["synth", "--out", str(d), "--samples", "1", "--town-size", "800", "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "in use by another run" in err and f"pid {os.getpid()}" in err and "--overwrite" not in err, err
     assert (d / "samples.jsonl.part").read_text().count("\n") == 1  # the first build's line, untouched
     w.close()
     assert [s["id"] for _, s in read_jsonl(d / "samples.jsonl")] == ["a"]
@@ -576,6 +577,116 @@ def test_a_second_bev_into_a_folder_being_written_is_refused_before_it_builds_it
     assert json.loads((out / "bev.json").read_text())["id"] == "a"
 
 
+def test_a_dataset_writer_never_closed_releases_its_folder_when_collected(tmp_path):
+    import gc
+
+    from bevclassic.dataset import DatasetWriter, read_jsonl
+
+    d = tmp_path / "d"
+
+    def build():  # the docstring's `w = DatasetWriter(...) ... w.close()`, raising in between
+        w = DatasetWriter(d)
+        w.add_sample({"id": "a", "map": "maps/m.png", "query": "queries/a.png"})
+        raise ValueError("the user's code")
+
+    with pytest.raises(ValueError):
+        build()
+    gc.collect()
+    # before: "d is in use by another run (pid <this process>)" until the process exited
+    w = DatasetWriter(d, overwrite=True)
+    w.add_sample({"id": "b", "map": "maps/m.png", "query": "queries/b.png"})
+    w.close()
+    assert [s["id"] for _, s in read_jsonl(d / "samples.jsonl")] == ["b"]
+
+
+def test_reading_a_dataset_never_writes_into_its_write_lock(tmp_path):
+    from bevclassic._io import lock_holder
+    from bevclassic.dataset import WRITE_LOCK, Dataset, DatasetWriter
+    from bevclassic.errors import DatasetError
+
+    d = tmp_path / "d"
+    w = DatasetWriter(d)
+    w.add_sample({"id": "a", "map": "maps/m.png", "query": "queries/a.png"})
+    assert lock_holder(d / WRITE_LOCK)["pid"] == os.getpid()
+    w._f.close()  # the build dies (the lock goes with its process)
+    w._release()
+    lock = d / WRITE_LOCK
+    os.utime(lock, ns=(1_000_000_000, 1_000_000_000))
+    with pytest.raises(DatasetError, match="did not finish"):
+        Dataset(d)
+    # before: the reader took the writer's exclusive lock and wrote (then emptied) its own record there
+    assert os.stat(lock).st_mtime_ns == 1_000_000_000 and lock.read_text() == ""
+    assert lock_holder(lock) is None
+    os.chmod(lock, 0o444)  # a reader that cannot write the lock file still tells a running build
+    fd = os.open(lock, os.O_RDONLY)
+    try:
+        from bevclassic._io import take_lock
+
+        assert take_lock(fd)  # exclusive on a read-only descriptor: a writer of another user
+        with pytest.raises(DatasetError, match="being written now"):
+            Dataset(d)
+    finally:
+        os.close(fd)
+
+
+def test_a_folder_holding_only_another_commands_lock_is_an_empty_folder_to_every_command(tmp_path):
+    from bevclassic._io import LOCK_NAMES, check_own_folder
+    from bevclassic.dataset import DatasetWriter
+    from bevclassic.evaluation import check_run_folder
+
+    for name in LOCK_NAMES:
+        d = tmp_path / name.strip(".")
+        d.mkdir()
+        (d / name).write_text("")  # a run of that command stopped before it wrote anything
+        # before: "folder is not empty and is not a bevclassic run folder (... it holds .localize.lock)"
+        check_run_folder(d)
+        check_own_folder(d, "bev.json", "bev output folder")
+        check_own_folder(d, "bundle.json", "localize bundle")
+        DatasetWriter.check_target(d)
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="it holds notes.txt"):
+        check_run_folder(tmp_path / "x")
+
+
+@pytest.mark.parametrize("name, what", [(".write.lock", "a dataset's write lock"),
+                                        (".bev.lock", "a bev folder's lock"), ("run.lock", "a run folder's lock")])
+def test_a_lock_error_names_whose_lock_it_is(tmp_path, name, what):
+    from bevclassic._io import FolderLock
+
+    os.mkfifo(tmp_path / name)
+    with pytest.raises(InputError) as e:
+        FolderLock(tmp_path, name=name)
+    assert f"{what} is a plain file" in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "link", "folder"])
+def test_synth_refuses_a_write_lock_that_is_no_file_before_it_builds_the_town(tmp_path, capsys, monkeypatch, kind):
+    import bevclassic.synth as synth
+    from bevclassic.cli import main
+
+    d = tmp_path / "d"
+    d.mkdir()
+    if kind == "fifo":
+        os.mkfifo(d / ".write.lock")
+    elif kind == "link":
+        (tmp_path / "elsewhere").write_text("")
+        os.symlink(tmp_path / "elsewhere", d / ".write.lock")
+    else:
+        (d / ".write.lock").mkdir()
+    built = []
+
+    def make_town(*a, **k):
+        built.append(a)
+        raise AssertionError("built")
+
+    monkeypatch.setattr(synth, "make_town", make_town)
+    rc = main(["synth", "--out", str(d), "--samples", "1", "--town-size", "800", "-q"])
+    err = capsys.readouterr().err
+    # before: the town was built first, and the writer failed on its lock only then
+    assert rc != 0 and not built and ".write.lock" in err and "a dataset's write lock" in err, err
+
+
 def test_geometry_collection_errors_name_the_path_in_the_file(tmp_path):
     from bevclassic.vector import read_vector_map
 
@@ -596,3 +707,13 @@ def test_geometry_collection_errors_name_the_path_in_the_file(tmp_path):
         {"type": "Feature", "properties": {"dashed": "yes"}, "geometry": {"type": "GeometryCollection", "geometries": [
             {"type": "LineString", "coordinates": [[0, 0], [1, 1]]}]}}]}) == "features[0].properties.dashed"
     assert key_of({"type": "Polygon", "coordinates": []}) == "coordinates"
+
+
+def test_a_second_dataset_writer_without_overwrite_is_told_the_first_runs_not_to_overwrite(tmp_path):
+    from bevclassic._io import FolderLockedError
+    from bevclassic.dataset import DatasetWriter
+
+    w = DatasetWriter(tmp_path / "d")
+    with pytest.raises(FolderLockedError, match="in use by another run"):
+        DatasetWriter(tmp_path / "d")
+    w.close()

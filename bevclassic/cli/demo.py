@@ -31,8 +31,6 @@ def add_arguments(p):
 
 #: what the demo writes inside --out (and all that --fresh deletes)
 _DEMO_PARTS = ("data", "eval", "localize")
-#: the lock a demo holds on its --out while it runs (an empty file after)
-_DEMO_LOCK = ".demo.lock"
 
 
 def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
@@ -50,14 +48,15 @@ def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
 
 
 def run(args) -> int:
-    from .._io import check_out_dir, listing
+    from .._io import LOCK_NAMES, check_out_dir, listing
 
     if args.samples < 1 or args.workers < 1:
         print("bevclassic demo: error: --samples and --workers must be >= 1", file=sys.stderr)
         return 2
     out = check_out_dir(args.out)
-    mine = [out / n for n in _DEMO_PARTS] + [out / _DEMO_LOCK]
-    strangers = sorted(p.name for p in out.iterdir() if p not in mine) if out.is_dir() else []
+    mine = [out / n for n in _DEMO_PARTS]
+    strangers = sorted(p.name for p in out.iterdir() if p not in mine and p.name not in LOCK_NAMES) \
+        if out.is_dir() else []
     if strangers:  # the demo deletes and rewrites its parts: never inside someone else's folder
         print(f"bevclassic demo: error: {out} holds files the demo did not write ({listing(strangers)}); "
               f"pick an empty or new --out", file=sys.stderr)
@@ -76,13 +75,13 @@ def run(args) -> int:
         print(f"bevclassic demo: error: {e} (or another --out)", file=sys.stderr)
         return 2
 
-    from .._io import FolderLock
+    from .._io import DEMO_LOCK, FolderLock
 
     out.mkdir(parents=True, exist_ok=True)
     # one demo per --out: a second one deleted the first's eval/ (its run.lock with it) and data/ under it,
     # and the first failed with "eval/predictions.jsonl: file not found"
-    with FolderLock(out, name=_DEMO_LOCK):
-        return _run(args, out, mine[:-1])
+    with FolderLock(out, name=DEMO_LOCK):
+        return _run(args, out, mine)
 
 
 def _run(args, out: Path, mine: list[Path]) -> int:
