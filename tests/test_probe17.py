@@ -717,3 +717,30 @@ def test_a_second_dataset_writer_without_overwrite_is_told_the_first_runs_not_to
     with pytest.raises(FolderLockedError, match="in use by another run"):
         DatasetWriter(tmp_path / "d")
     w.close()
+
+
+def test_a_bev_stopped_inside_its_camera_pictures_lists_those_written(tmp_path, monkeypatch):
+    import bevclassic.cli.bev as bev
+    from bevclassic.cli import main
+
+    _two_sweeps(tmp_path)
+    real_load = bev._load_input
+
+    def load(args):  # a sample with cameras (the camera hook below stands for bevclassic.camera's)
+        inputs, name = real_load(args)
+        inputs.sensors["cameras"] = [{"image": "front.jpg"}]
+        return inputs, name
+
+    def panels(inputs, out, **k):  # Ctrl-C after the first camera picture
+        (out / "camera_front.png").write_bytes(b"png")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bev, "_load_input", load)
+    monkeypatch.setattr(bev, "_camera_hooks", lambda: (None, panels))
+    out = tmp_path / "o"
+    assert main(["bev", str(tmp_path / "a.bin"), "--format", "kitti_bin", "-q", "--out", str(out)]) == 130
+    # before: camera_front.png was listed by nobody, so no later run removed it
+    assert "camera_front.png" in json.loads((out / "bev.json").read_text())["files"]
+    monkeypatch.undo()
+    assert main(["bev", str(tmp_path / "c.bin"), "--format", "kitti_bin", "-q", "--out", str(out)]) == 0
+    assert not (out / "camera_front.png").exists()

@@ -221,7 +221,11 @@ def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files:
     # -- camera section (hook owned by bevclassic.camera) --------------------------------
     _, panels = _camera_hooks()
     if panels is not None and inputs.sensors.get("cameras"):
-        extra = panels(inputs, out, lidar=result, args=args)
+        try:
+            extra = panels(inputs, out, lidar=result, args=args)
+        except BaseException:  # stopped inside the hook (Ctrl-C): its pictures so far, for the next run to remove
+            files += sorted(p.name for p in out.glob("camera_*.png") if p.name not in files)
+            raise
         files += [str(Path(p).name) for p in extra or []]
 
     summary["files"] = list(files)
