@@ -11,7 +11,8 @@ def add_arguments(p):
     p.add_argument("dataset", help="dataset folder (format v1)")
     p.add_argument("--out", required=True, help="run folder (created; re-running resumes it)")
     p.add_argument("--preset", default=None,
-                   help="preset name (see `bevclassic presets`) or a JSON config file; default: fast")
+                   help="preset name (see `bevclassic presets`), a JSON config file, or a run folder "
+                        "(RUN_FOLDER: the config.json of that run, to reproduce it); default: fast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set frames=4 --set aligner.name=orb "
                         "--set retriever.options.coarse_rotations=72 (repeatable; values parsed as JSON)")
