@@ -81,12 +81,7 @@ def test_a_bev_folder_stopped_while_written_is_marked_incomplete_and_can_be_writ
     import bevclassic.cli.bev as bev
     from bevclassic.cli import main
 
-    rng = np.random.default_rng(0)
-    for name in ("a", "c"):
-        pts = rng.uniform(-20, 20, (500, 4)).astype(np.float32)
-        pts[:, 2] = 0.0
-        pts[:, 3] = 0.5
-        pts.tofile(tmp_path / f"{name}.bin")
+    _two_sweeps(tmp_path)
     out = tmp_path / "o"
     argv = ["bev", "--format", "kitti_bin", "-q", "--out", str(out)]
     assert main([*argv[:1], str(tmp_path / "a.bin"), *argv[1:]]) == 0
