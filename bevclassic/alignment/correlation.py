@@ -241,21 +241,34 @@ def _variance_mode(cfg: "CorrelationAligner.Config", li: int) -> str:
     return "shared" if cfg.refine_variance == "shared" else "exact"
 
 
+def _last_level(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
+                cfg: "CorrelationAligner.Config", starts, radius_m: float) -> list[list]:
+    """The last level's local search (+-``radius_m``) from the points of each ``(yaw_deg, xys)`` of
+    ``starts``, one canvas per heading: one list of states per start (the diagnoses' shared body)."""
+    if len(cfg.resolutions) < 2:
+        raise ValueError("the aligner has one level only: no local last-level search")
+    classes, weights, levels = _prepare_levels(query, window, cfg)
+    li = len(levels) - 1
+    region = search_region(window, grid, candidate)
+    steps = cfg.heading_steps_deg
+    out = []
+    for yaw_deg, xys in starts:
+        xys = [xy for xy in np.asarray(xys, float).reshape(-1, 2) if region.contains(xy[None])[0]]
+        out.append(_refine_shared(window, classes, weights, levels[li], region, yaw_deg, xys, float(steps[li]),
+                                  float(steps[li - 1]), radius_m, cfg, _variance_mode(cfg, li)) if xys else [])
+    return out
+
+
 def last_level_peak_near(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
                          pose: Pose2D, cfg: "CorrelationAligner.Config", radius_m: float = 1.5) -> Peak:
     """The last level's best placement within ``radius_m`` (and a step or two of heading) of
     ``pose``, with the score the search gives its states. A diagnosis: refined from the true
     pose, it tells a search loss (the truth's basin scores higher than the answer, the search
     did not reach it) from a score loss (the answer scores higher)."""
-    if len(cfg.resolutions) < 2:
-        raise ValueError("the aligner has one level only: no local last-level search")
-    classes, weights, levels = _prepare_levels(query, window, cfg)
-    li = len(levels) - 1
-    steps = cfg.heading_steps_deg
-    st = _refine(window, classes, weights, levels[li], search_region(window, grid, candidate),
-                 math.degrees(pose.yaw), np.array([pose.x, pose.y]), float(steps[li]), float(steps[li - 1]),
-                 radius_m, cfg, _variance_mode(cfg, li))
-    return Peak(_state_pose(st), st[2])
+    (states,) = _last_level(query, window, grid, candidate, cfg, [(math.degrees(pose.yaw), [pose.xy])], radius_m)
+    if not states:
+        raise ValueError(f"pose ({pose.x:.1f}, {pose.y:.1f}) lies outside the candidate's search region")
+    return Peak(_state_pose(states[0]), states[0][2])
 
 
 def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
@@ -267,25 +280,14 @@ def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid,
     alike further along (or turned round), the coarser levels rank the truth's basin below slid
     peaks, and this search of the whole corridor at the finest level tells whether the score
     would still prefer it. One map canvas per direction."""
-    if len(cfg.resolutions) < 2:
-        raise ValueError("the aligner has one level only: no local last-level search")
     if not (reach_m >= 0 and step_m > 0 and radius_m > 0) or 2.0 * radius_m < step_m:
         raise ValueError(f"reach_m >= 0, step_m > 0 and radius_m >= step_m / 2 (the points' windows must "
                          f"cover the line), got {reach_m}, {step_m}, {radius_m}")
-    classes, weights, levels = _prepare_levels(query, window, cfg)
-    li = len(levels) - 1
-    region = search_region(window, grid, candidate)
-    steps = cfg.heading_steps_deg
     along = np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
     pts = np.array([pose.x, pose.y])[None] + np.arange(-reach_m, reach_m + 1e-9, step_m)[:, None] * along[None]
-    pts = pts[region.contains(pts)]
-    peaks: list[Peak] = []
-    for turn in ((0.0, 180.0) if len(pts) else ()):
-        for st in _refine_shared(window, classes, weights, levels[li], region, math.degrees(pose.yaw) + turn,
-                                 list(pts), float(steps[li]), float(steps[li - 1]), radius_m, cfg,
-                                 _variance_mode(cfg, li)):
-            if np.isfinite(st[2]):
-                peaks.append(Peak(_state_pose(st), st[2]))
+    yaw = math.degrees(pose.yaw)
+    runs = _last_level(query, window, grid, candidate, cfg, [(yaw, pts), (yaw + 180.0, pts)], radius_m)
+    peaks = [Peak(_state_pose(st), st[2]) for states in runs for st in states if np.isfinite(st[2])]
     return sorted(peaks, key=lambda p: -p.score)
 
 
