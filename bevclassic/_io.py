@@ -351,13 +351,21 @@ def open_lock(path: str | Path, *, what: str, mode: int = 0o644, read: bool = Tr
         fd = os.open(path, flags, mode)
     except OSError:
         if not through_links and path.is_symlink():
-            raise InputError(f"is a symbolic link (to {os.readlink(path)}); {what} is a plain file: remove the link",
-                             file=path) from None
+            raise _not_plain(path, what, "link") from None
         raise
     if not stat.S_ISREG(os.fstat(fd).st_mode):
         os.close(fd)
-        raise InputError(f"is not a regular file (a FIFO or a device); {what} is a plain file: remove it", file=path)
+        raise _not_plain(path, what, "irregular")
     return fd
+
+
+def _not_plain(path: Path, what: str, kind: str) -> InputError:
+    """The refusal of a lock path that holds no plain file (``kind``: "link", "folder" or "irregular")."""
+    if kind == "link":
+        return InputError(f"is a symbolic link (to {os.readlink(path)}); {what} is a plain file: remove the link",
+                          file=path)
+    there = "a folder" if kind == "folder" else "not a regular file (a FIFO or a device)"
+    return InputError(f"is {there}; {what} is a plain file: remove it", file=path)
 
 
 def take_lock(fd, *, exclusive: bool = True, wait: bool = False) -> bool:
@@ -388,16 +396,12 @@ def lock_holder(path: str | Path) -> dict | None:
         return None
     except OSError:
         if path.is_symlink():
-            raise InputError(f"is a symbolic link (to {os.readlink(path)}); {what} is a plain file: remove the link",
-                             file=path) from None
+            raise _not_plain(path, what, "link") from None
         raise
     try:
         mode = os.fstat(fd).st_mode
-        if stat.S_ISDIR(mode):
-            raise InputError(f"is a folder; {what} is a plain file: remove it", file=path)
         if not stat.S_ISREG(mode):
-            raise InputError(f"is not a regular file (a FIFO or a device); {what} is a plain file: remove it",
-                             file=path)
+            raise _not_plain(path, what, "folder" if stat.S_ISDIR(mode) else "irregular")
         if take_lock(fd, exclusive=False):
             return None
         return _read_holder(fd)
