@@ -268,6 +268,19 @@ def writing_own_folder(folder: str | Path, marker: str, earlier: set[str], likel
         raise
 
 
+@contextlib.contextmanager
+def own_folder_lock(folder: Path, marker: str, what: str):
+    """Hold the command's lock on its own output ``folder`` (created; :data:`OWN_FOLDER_LOCKS` by
+    ``marker``) and yield the earlier run's files (:func:`listed_files`): the folder is checked again
+    (:func:`check_own_folder`) and the list read only under the lock, so that a second run is refused
+    before its work and never removes what the first writes. The caller checks the folder once before
+    (no lock file is made in someone else's folder)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with FolderLock(folder, name=OWN_FOLDER_LOCKS[marker]):
+        check_own_folder(folder, marker, what)
+        yield listed_files(folder, marker)
+
+
 def remove_stale(folder: str | Path, earlier: set[str], now) -> None:
     """Remove the files an earlier run of a command listed (:func:`listed_files`) that this run did
     not write: a picture of another sample must not pass for this one's."""

@@ -35,8 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from ._io import (OWN_FOLDER_LOCKS, FolderLock, atomic_write_text, check_own_folder, listed_files,
-                  remove_stale, writing_own_folder)
+from ._io import atomic_write_text, check_own_folder, own_folder_lock, remove_stale, writing_own_folder
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, fit, heat,
@@ -276,12 +275,9 @@ def write_bundle(dataset, sample_id: str, localizer: Localizer, out: str | Path,
     """
     out = Path(out)
     check_own_folder(out, "bundle.json", "localize bundle")  # before the folder and its lock are made
-    out.mkdir(parents=True, exist_ok=True)
     # one writer per bundle folder: two localize runs into one --out interleaved their pictures; the
     # earlier run's list of files is read (and they are removed) only under the lock
-    with FolderLock(out, name=OWN_FOLDER_LOCKS["bundle.json"]):
-        check_own_folder(out, "bundle.json", "localize bundle")
-        earlier = listed_files(out, "bundle.json")
+    with own_folder_lock(out, "bundle.json", "localize bundle") as earlier:
         sample = dataset[sample_id]
         result = localizer.localize_sample(dataset, sample, reuse_window=False)
         files: dict[str, str] = {}

@@ -139,8 +139,7 @@ def _load_input(args):
 
 
 def run(args) -> int:
-    from .._io import (OWN_FOLDER_LOCKS, FolderLock, check_out_dir, check_own_folder, listed_files, remove_stale,
-                       writing_own_folder)
+    from .._io import check_out_dir, check_own_folder, own_folder_lock, remove_stale, writing_own_folder
     from ..config import parse_overrides
 
     out = check_out_dir(args.out)
@@ -152,12 +151,9 @@ def run(args) -> int:
     from ..registry import create
 
     seg = create("segmenter", "lidar", options)
-    out.mkdir(parents=True, exist_ok=True)
     # one writer per folder (two runs interleaved), taken before the BEV is built: a second run is refused
     # at once, and reads the earlier run's list of files (and removes them) only while no other writes them
-    with FolderLock(out, name=OWN_FOLDER_LOCKS["bev.json"]):
-        check_own_folder(out, "bev.json", "bev output folder")
-        earlier = listed_files(out, "bev.json")
+    with own_folder_lock(out, "bev.json", "bev output folder") as earlier:
         t0 = time.process_time()
         result = seg.build(inputs)
         cpu_s = time.process_time() - t0
