@@ -124,6 +124,11 @@ def test_eval_compare_refuses_one_folder_given_twice_in_any_spelling_and_keeps_r
     # a bar in a name or a preset label split its row into one column more than the header
     assert all(len(row.replace("\\|", "").split("|")) == len(rows[0].split("|")) for row in rows), rows
     assert rows[2].startswith("| a\\|b | fast |") and rows[3].startswith("| c | mine\\|v2 |"), rows
+    # `eval-compare .` inside a run folder: the row is the folder's name (the name of "." is empty, and
+    # that was refused as "a run folder is given twice ()")
+    monkeypatch.chdir(tmp_path / "r")
+    assert main(["eval-compare", "."]) == 0
+    assert capsys.readouterr().out.splitlines()[2].startswith("| r | fast |")
 
 
 # --- OSM: a width in feet (the OSM wiki's 10'6") is read, not dropped as "not 1..40 m" ---------------

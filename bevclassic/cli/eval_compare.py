@@ -42,17 +42,19 @@ def run(args) -> int:
     if twice:
         print(f"bevclassic eval-compare: error: a run folder is given twice ({', '.join(twice)})", file=sys.stderr)
         return 2
-    names = args.names.split(",") if args.names else [Path(r).name for r in args.runs]
-    if len(names) != len(args.runs):
-        print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
-        return 2
-    if not args.names and len(set(names)) < len(names):  # runs/a/fast, runs/b/fast: rows told apart by path
-        names = [str(r) for r in args.runs]
-    if len(set(names)) < len(names) or not all(names):
-        what = f"--names must name each run once, got {args.names!r}" if args.names else \
-            f"a run folder is given twice ({', '.join(sorted({n for n in names if names.count(n) > 1}))})"
-        print(f"bevclassic eval-compare: error: {what}", file=sys.stderr)
-        return 2
+    if args.names:
+        names = args.names.split(",")
+        if len(names) != len(args.runs):
+            print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
+            return 2
+        if len(set(names)) < len(names) or not all(names):
+            print(f"bevclassic eval-compare: error: --names must name each run once, got {args.names!r}",
+                  file=sys.stderr)
+            return 2
+    else:  # the folder's name ("." is the one it stands for); distinct folders (above) have distinct paths
+        names = [Path(r).name or Path(r).resolve().name or str(r) for r in args.runs]
+        if len(set(names)) < len(names):  # runs/a/fast, runs/b/fast: rows told apart by path
+            names = [str(r) for r in args.runs]
     rows = []
     for name, folder in zip(names, args.runs):
         metrics, record = load_run(folder)
