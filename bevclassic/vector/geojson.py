@@ -101,7 +101,7 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         if not isinstance(props, Mapping):
             raise InputError(f"must be an object (or null), got {type(props).__name__}", file=path,
                              key=f"{key}.properties")
-        fid = str(feat.get("id", props.get("id", key)))
+        fid = _feature_id(feat, key)
         raw = props.get(class_property)
         if isinstance(raw, (list, dict)):
             raise InputError(f"must be a class name, got {raw!r:.60}", file=path,
@@ -151,6 +151,12 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                      projection=proj)
 
 
+def _feature_id(feat: Mapping, key: str) -> str:
+    """A feature's id: its own, else its properties' ``id``, else where it is in the file (``key``)."""
+    props = feat.get("properties") or {}
+    return str(feat.get("id", props.get("id", key) if isinstance(props, Mapping) else key))
+
+
 def _at(gkey: str, sub: str) -> str:
     """The key of ``sub`` inside the geometry at ``gkey`` ("" for the file's top level)."""
     return f"{gkey}.{sub}" if gkey and sub else gkey or sub
@@ -171,8 +177,7 @@ def _collections_opened(items, path: Path) -> list:
         members = g.get("geometries")
         if not isinstance(members, list):
             raise InputError("must be a list of geometries", file=path, key=_at(gkey, "geometries"))
-        props = feat.get("properties") or {}
-        fid = feat.get("id", props.get("id", key) if isinstance(props, Mapping) else key)
+        fid = _feature_id(feat, key)
         stack.extend(reversed([(key, {"type": "Feature", "id": f"{fid}[{j}]", "properties": feat.get("properties"),
                                       "geometry": m}, _at(gkey, f"geometries[{j}]"))
                                for j, m in enumerate(members)]))
