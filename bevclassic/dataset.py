@@ -861,8 +861,6 @@ def _writing_now(root: Path) -> str | None:
 #: samples.jsonl while a DatasetWriter writes it: renamed when the writer closes without an error,
 #: so that a build killed halfway leaves no dataset that validates with part of its samples
 PARTIAL_SAMPLES = "samples.jsonl.part"
-#: the lock a :class:`DatasetWriter` holds on its folder while it writes (an empty file after):
-#: :data:`bevclassic._io.WRITE_LOCK`, one of the commands' lock files (:data:`bevclassic._io.LOCK_NAMES`)
 
 
 class DatasetWriter:
