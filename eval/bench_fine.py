@@ -155,6 +155,9 @@ def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, 
             "final": _state_errors(al.debug.get(last, []), truth) if last else [],
             "alternatives": [dict(pose_errors(p, truth), score=round(float(s), 4))
                              for p, s, _s0 in al.debug.get("alternatives", [])]})
+        if "corridor" in al.debug:  # the aligner searched the answer's road again (corridor_reach_m)
+            rec["aligned"][-1]["corridor"] = {k: (round(float(v), 4) if not isinstance(v, bool) else v)
+                                              for k, v in al.debug["corridor"].items()}
     rec["chosen_rank"] = None if chosen is None else aligned[chosen].rank
     final = None if chosen is None else aligned[chosen].alignment
     rec["final"] = pose_errors(final.pose, truth) if final is not None else None

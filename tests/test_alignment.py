@@ -497,3 +497,46 @@ def test_same_heading_groups_join_states_at_one_heading_within_the_span():
     assert _same_heading_groups(states, 16.0) == [[0, 1, 4], [2], [3]]
     assert _same_heading_groups(states, 10.0) == [[0, 1], [2], [3], [4]]
     assert _same_heading_groups(states, 0.0) == [[0], [1], [2], [3], [4]]
+
+
+def test_corridor_search_takes_back_a_slid_answer(tmp_path):
+    """A perfect query of a corridor (tuning seed 9, sample 9 of the clean synthetic level): level 0
+    ranks the truth's basin below slid peaks and the block search ends 13 m along the road, unsure
+    (confidence 0); the last-level search along the answer's road finds the truth and replaces it.
+    The same answer with the corridor off stays slid; a sure answer is never searched again."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=9, samples=10, level="clean")
+    ds = Dataset(tmp_path / "d")
+    sample = [s for s in ds if s.id == "synth9_00009"][0]
+    cfg = resolve("fast")[1]
+    on = Localizer(cfg).localize_sample(ds, sample)
+    off_cfg = {**cfg, "aligner": {**cfg["aligner"], "options": {**cfg["aligner"].get("options", {}),
+                                                                 "corridor_reach_m": 0.0}}}
+    off = Localizer(off_cfg).localize_sample(ds, sample)
+    assert off.pose.distance(sample.pose) > 10.0
+    assert on.pose.distance(sample.pose) < 0.5 and math.degrees(on.pose.yaw_error(sample.pose)) < 0.5
+    corridor = on.alignment.debug["corridor"]
+    assert corridor["replaced"] and corridor["best_score"] > corridor["answer_score"] + 0.005
+    assert "corridor" not in off.alignment.debug
+    # the slid answer stays among the runners-up, with its own last-level score
+    assert any(p.distance(off.pose) < 1.0 for p, _s, _s0 in on.alignment.debug["alternatives"])
+    sure = [s for s in ds if s.id == "synth9_00000"][0]
+    res = Localizer(cfg).localize_sample(ds, sure)
+    assert res.alignment.confidence >= 0.05 and "corridor" not in res.alignment.debug
+
+
+def test_corridor_options_are_checked():
+    """The corridor search's options have ranges; a one-level search (no finer level to search the
+    corridor at) runs without it."""
+    from bevclassic.alignment.correlation import CorrelationAligner
+
+    one = CorrelationAligner.Config(resolutions=(2.0,), heading_steps_deg=(3.0,), refine_radius_m=())
+    assert one.corridor_reach_m > 0  # the default stands; the search simply has no finer level
+    for key, value in (("corridor_reach_m", -1.0), ("corridor_below", 1.5), ("corridor_margin", -0.1),
+                       ("corridor_min_score", 2.0)):
+        with pytest.raises(ValueError, match=key):
+            CorrelationAligner.Config(**{key: value})

@@ -34,6 +34,13 @@ parabolic fits.
   before the next level; the best two (and the seed's) reach the last level. Hypotheses
   that enter a level at the same heading a few metres apart (``shared_window_m``) are
   searched on one canvas covering their windows, each within its own window.
+* Corridor: an unsure answer that matches well (level-0 confidence below ``corridor_below``,
+  last-level score at least ``corridor_min_score``) is searched again at the last level along
+  its road, +-``corridor_reach_m`` either way, at its heading and its reverse, on one canvas per
+  direction; a basin there that beats the answer's own (on the same canvas) by more than
+  ``corridor_margin`` replaces it. In a corridor level 0 ranks the truth's basin below peaks slid
+  along the road, so it never reaches the finer levels; a clean query keeps the 0.5 m margin
+  that tells them apart, a noisy one mostly does not (``eval/results/fine_notes.md``).
 * Cost: about 70-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
 * ``Alignment.debug["alternatives"]``: the other distinct last-level hypotheses, best
   first, as (pose, last-level score, level-0 score), the answer excluded.
@@ -283,8 +290,7 @@ def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid,
     if not (reach_m >= 0 and step_m > 0 and radius_m > 0) or 2.0 * radius_m < step_m:
         raise ValueError(f"reach_m >= 0, step_m > 0 and radius_m >= step_m / 2 (the points' windows must "
                          f"cover the line), got {reach_m}, {step_m}, {radius_m}")
-    along = np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
-    pts = np.array([pose.x, pose.y])[None] + np.arange(-reach_m, reach_m + 1e-9, step_m)[:, None] * along[None]
+    pts = _corridor_line(pose, reach_m, step_m)
     yaw = math.degrees(pose.yaw)
     runs = _last_level(query, window, grid, candidate, cfg, [(yaw, pts), (yaw + 180.0, pts)], radius_m)
     peaks = [Peak(_state_pose(st), st[2]) for states in runs for st in states if np.isfinite(st[2])]
@@ -362,16 +368,88 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
         debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
         debug["level_process_s"].append(time.process_time() - t_level - sum(debug["level_process_s"]))
     answer = _answer(states, cfg.seed_margin)
+    second = _second_peak(vol, yaws, xy0, _state_pose(answer), cfg)
+    if (cfg.corridor_reach_m > 0 and len(levels) > 1 and answer[2] >= cfg.corridor_min_score
+            and correlation_confidence(answer[3], second) < cfg.corridor_below):
+        t_corr = time.process_time()
+        corridor = _corridor_states(window, classes, weights, levels[-1], region, answer, steps, cfg)
+        # the answer's own basin on the corridor's canvas: the comparison is made on one canvas
+        # (a basin re-searched on another canvas moves by ~0.01), and against the answer's own
+        # score too, so only a clearly better basin elsewhere on the road replaces it
+        own = [st for st in corridor if _same_basin(st, answer)]
+        rivals = [st for st in corridor if not _same_basin(st, answer)]
+        debug["corridor"] = {"answer_score": answer[2], "replaced": False}
+        if own:
+            debug["corridor"]["own_score"] = max(st[2] for st in own)
+        if rivals:
+            best = max(rivals, key=lambda st: st[2])
+            bar = max([answer[2]] + [st[2] for st in own])
+            replaced = best[2] > bar + cfg.corridor_margin
+            debug["corridor"].update(best_score=best[2], replaced=replaced)
+            if replaced:
+                # its level-0 score: the level-0 volume's best within a level-0 step of it
+                s0 = _level0_near(vol, yaws, xy0, _state_pose(best), steps[0], lv0.resolution)
+                answer = (best[0], best[1], best[2], s0, False)
+                second = _second_peak(vol, yaws, xy0, _state_pose(answer), cfg)
+            states = states + [best]
+        debug["corridor"]["process_s"] = time.process_time() - t_corr
     yaw_deg, xy, score, s0, _ = answer
     peak = Peak(_state_pose(answer), score)
     debug["alternatives"] = _alternatives(states, answer)
-    # second peak: the best level-0 score outside the chosen answer's neighbourhood
-    ans = peak.pose
+    return peak, max(s0, 1e-9), second, debug
+
+
+def _second_peak(vol: np.ndarray, yaws: np.ndarray, xy0: np.ndarray, ans: Pose2D, cfg) -> float:
+    """The best level-0 score outside the neighbourhood of ``ans`` (the confidence's second peak)."""
     near_h = _circ_diff_deg(yaws, math.degrees(ans.yaw)) < cfg.exclusion_deg
     near_p = np.hypot(xy0[..., 0] - ans.x, xy0[..., 1] - ans.y) < cfg.exclusion_m
     outside = ~(near_h[:, None, None] & near_p[None])
-    second = float(np.max(vol[outside])) if np.any(outside & np.isfinite(vol)) else 0.0
-    return peak, max(s0, 1e-9), second, debug
+    return float(np.max(vol[outside])) if np.any(outside & np.isfinite(vol)) else 0.0
+
+
+def _level0_near(vol: np.ndarray, yaws: np.ndarray, xy0: np.ndarray, pose: Pose2D, step_deg: float,
+                 res_m: float) -> float:
+    """The best level-0 score within a pixel and a heading step of ``pose`` (0 where none is finite:
+    a corridor placement whose heading level 0 never swept)."""
+    near_h = _circ_diff_deg(yaws, math.degrees(pose.yaw)) <= step_deg
+    near_p = np.hypot(xy0[..., 0] - pose.x, xy0[..., 1] - pose.y) <= res_m
+    sub = vol[near_h][:, near_p]
+    fin = sub[np.isfinite(sub)]
+    return float(fin.max()) if fin.size else 0.0
+
+
+#: the corridor search's points along the road, and each point's window (the window must
+#: cover the gap between two points)
+CORRIDOR_STEP_M, CORRIDOR_RADIUS_M = 3.0, 2.0
+
+
+def _corridor_line(pose: Pose2D, reach_m: float, step_m: float) -> np.ndarray:
+    """Points every ``step_m`` on the line through ``pose`` along its heading, within ``reach_m`` either
+    way, ``pose`` itself among them."""
+    along = np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
+    n = int(math.floor(reach_m / step_m + 1e-9))
+    return np.array([pose.x, pose.y])[None] + (step_m * np.arange(-n, n + 1))[:, None] * along[None]
+
+
+def _same_basin(st, other) -> bool:
+    return bool(np.hypot(*(np.asarray(st[1]) - np.asarray(other[1]))) < _SAME_BASIN_M
+                and _circ_diff_deg(st[0], other[0]) < _SAME_BASIN_DEG)
+
+
+def _corridor_states(window, classes, weights, level: _Level, region: SearchRegion, answer, steps, cfg) -> list:
+    """The last level's placements along the answer's road, either way (``corridor_reach_m``), at the
+    answer's heading and its reverse: one state (yaw, xy, score, level-0 score 0, not the seed's)
+    per point inside the region with a finite score."""
+    pose = _state_pose(answer)
+    pts = [xy for xy in _corridor_line(pose, cfg.corridor_reach_m, CORRIDOR_STEP_M) if region.contains(xy[None])[0]]
+    if not pts:
+        return []
+    out = []
+    for yaw_deg in (answer[0], answer[0] + 180.0):
+        res = _refine_shared(window, classes, weights, level, region, yaw_deg, pts, float(steps[-1]),
+                             float(steps[-2]), CORRIDOR_RADIUS_M, cfg, _variance_mode(cfg, len(steps) - 1))
+        out += [(y, xy, sc, 0.0, False) for y, xy, sc in res if np.isfinite(sc)]
+    return out
 
 
 def _state_pose(st) -> Pose2D:
@@ -580,6 +658,18 @@ class CorrelationAligner:
         #: pose matched 180 deg turned has no seed near the truth); off by default, as measured
         #: in eval/results/fine.md
         seed_flip: bool = False
+        #: an unsure answer (confidence below ``corridor_below``) that matches well (last-level
+        #: score at least ``corridor_min_score``) is searched again at the last level along its
+        #: road, +-this many metres either way, at its heading and its reverse; the corridor's
+        #: best placement replaces it when it scores more than ``corridor_margin`` higher (0 =
+        #: off). Where a road looks alike further along, level 0 ranks the truth's basin below
+        #: slid peaks and never refines it; only a query that matches well keeps the 0.5 m
+        #: margin that tells the truth from the slide (eval/results/fine_notes.md). A one-level
+        #: search has no finer level to search it at: no corridor
+        corridor_reach_m: float = option(40.0, ge=0.0, le=200.0)
+        corridor_below: float = option(0.05, ge=0.0, le=1.0)
+        corridor_min_score: float = option(0.8, ge=-1.0, le=1.0)
+        corridor_margin: float = option(0.005, ge=0.0, le=1.0)
         #: ignore the candidate's heading seeds and sweep all headings
         ignore_seeds: bool = False
         #: headings correlated per FFT batch (memory vs overhead)
