@@ -560,17 +560,29 @@ def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion
     rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
     pos = _ego_world(frame, level, rr, cc)
     outside = ~region.contains(pos)
+    # the canvas is axis-aligned: x depends on the column only, y on the row only
+    col_x, row_y = pos[0, :, 0], pos[:, 0, 1]
     out = []
     for xy in pts:
         center = yaw_deg
-        bad = outside | (np.hypot(pos[..., 0] - xy[0], pos[..., 1] - xy[1]) > radius + 1e-6)
+        # each hypothesis' window, plus a pixel of border for the sub-pixel fit, as a slice of the
+        # canvas: on a canvas shared by many windows (a corridor) the rest is masked anyway
+        rows = np.flatnonzero(np.abs(row_y - xy[1]) <= radius + 1e-6)
+        cols = np.flatnonzero(np.abs(col_x - xy[0]) <= radius + 1e-6)
+        if not len(rows) or not len(cols):
+            out.append((float(center), np.asarray(xy, float), -np.inf))
+            continue
+        r0, r1 = max(0, rows[0] - 1), min(oh, rows[-1] + 2)
+        c0, c1 = max(0, cols[0] - 1), min(ow, cols[-1] + 2)
+        sub = pos[r0:r1, c0:c1]
+        bad = outside[r0:r1, c0:c1] | (np.hypot(sub[..., 0] - xy[0], sub[..., 1] - xy[1]) > radius + 1e-6)
         for _attempt in range(2):
             yaws = np.round(center + step * np.arange(-n, n + 1), 6)
             todo = np.array([y for y in yaws if y not in cache])
             if len(todo):
                 for y, s in zip(todo, _surfaces(level, np.radians(todo), spec, cfg.batch, centre, var)):
                     cache[float(y)] = s
-            vol = np.stack([cache[float(y)] for y in yaws])
+            vol = np.stack([cache[float(y)][r0:r1, c0:c1] for y in yaws])
             vol = np.where(bad[None], -np.inf, vol)
             k, r, c = np.unravel_index(int(np.argmax(vol)), vol.shape)
             if 0 < k < len(yaws) - 1:
@@ -582,7 +594,7 @@ def _refine_shared(window, classes, weights, level: _Level, region: SearchRegion
             dk = parabola(per_yaw[k - 1], per_yaw[k], per_yaw[k + 1])
         surf = np.where(np.isfinite(vol[k]), vol[k], np.nanmin(np.where(np.isfinite(vol[k]), vol[k], np.inf)))
         dr, dc = peak_offset(surf, int(r), int(c))
-        fr, fc = int(r) + dr, int(c) + dc
+        fr, fc = r0 + int(r) + dr, c0 + int(c) + dc
         out.append((float(yaws[k] + dk * step), _ego_world(frame, level, fr, fc), float(vol[k, r, c])))
     return out
 
