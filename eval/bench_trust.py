@@ -43,6 +43,10 @@ SETS = {
     "synthetic noisy, 400": ("synth", "noisy", tuple(range(120, 130)), 40, "fast"),
     "synthetic hard, 160": ("synth", "hard", (130, 131, 132, 133), 40, "fast"),
     "real-map noisy, 120": ("realmaps", "noisy", (1001,), 30, "fast"),
+    # fresh seeds (session 18), first looked at with the corridor search and its refitted table
+    "synthetic noisy, 400 (140-149)": ("synth", "noisy", tuple(range(140, 150)), 40, "fast"),
+    "synthetic clean, 400": ("synth", "clean", tuple(range(150, 160)), 40, "fast"),
+    "real-map noisy, 120 (1002)": ("realmaps", "noisy", (1002,), 30, "fast"),
 }
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 
