@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -104,6 +105,8 @@ def main(argv=None) -> int:
     ap.add_argument("--report", action="store_true", help="score the committed correction on held-out towns")
     ap.add_argument("--out", default="-", help="markdown report (with --report)")
     a = ap.parse_args(argv)
+    # a 5 km town at 0.5 m/px is a 3 GB raster, above the library's default limit (as bench_city.py)
+    os.environ.setdefault("BEVCLASSIC_MAX_RASTER_MB", "4096")
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bevclassic import integrity
 
