@@ -204,6 +204,9 @@ def main(argv=None) -> int:
         if from_base and not a.base:
             raise SystemExit(f"--variants {v!r}: a base: variant needs --base REV")
         name, opts = _variant(v[len("base:"):] if from_base else v)
+        if name in variants:  # the later one would replace the earlier without a word
+            raise SystemExit(f"--variants {v!r}: the name {name!r} is given twice (a base: variant needs a name "
+                             "of its own)")
         variants[name] = opts
         package[name] = "bevbase" if from_base else "bevclassic"
     if not a.towns and not a.report:

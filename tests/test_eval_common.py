@@ -166,3 +166,18 @@ def test_bench_speed_output_changes_count_a_score_that_turned_finite():
     assert "cell score inf" in line and "margin 0," in line and "more than 1e-3 in 1," in line
     (line,) = bench._output_changes(before, [same, {**moved, "cells": [0.5, -np.inf, 0.2005]}])
     assert "cell score 0.0005" in line
+
+
+def test_city_variants_refuses_a_name_given_twice():
+    """eval/city_variants.py: `base:main` beside `main` was silently one variant (the later replaced
+    the earlier in the name -> options map), so a code change ran against itself; now the second
+    name is refused before any town is built or any revision exported."""
+    import pytest
+
+    from _eval_modules import load_eval
+
+    cv = load_eval("city_variants")
+    with pytest.raises(SystemExit, match="given twice"):
+        cv.main(["--base", "HEAD", "--report", "/nonexistent:1", "--variants", "main={}", "base:main={}"])
+    with pytest.raises(SystemExit, match="given twice"):
+        cv.main(["--report", "/nonexistent:1", "--variants", "w={}", 'w={"place_search_min_km2": -1}'])
