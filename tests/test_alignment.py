@@ -499,43 +499,78 @@ def test_same_heading_groups_join_states_at_one_heading_within_the_span():
     assert _same_heading_groups(states, 0.0) == [[0], [1], [2], [3], [4]]
 
 
-def test_corridor_search_takes_back_a_slid_answer(tmp_path):
-    """A perfect query of a corridor (tuning seed 9, sample 9 of the clean synthetic level): level 0
-    ranks the truth's basin below slid peaks and the block search ends 13 m along the road, unsure
-    (confidence 0); the last-level search along the answer's road finds the truth and replaces it.
-    The same answer with the corridor off stays slid; a sure answer is never searched again."""
+def _corridor_sample(tmp_path):
+    """Tuning seed 9, sample 9 of the clean synthetic level: a perfect query of a corridor."""
     from bevclassic.dataset import Dataset
-    from bevclassic.localizer import Localizer
-    from bevclassic.presets import resolve
     from bevclassic.synth import write_dataset
 
     write_dataset(tmp_path / "d", seed=9, samples=10, level="clean")
     ds = Dataset(tmp_path / "d")
-    sample = [s for s in ds if s.id == "synth9_00009"][0]
+    return ds, {s.id: s for s in ds}
+
+
+def _with_aligner(cfg: dict, **options) -> dict:
+    return {**cfg, "aligner": {**cfg["aligner"], "options": {**cfg["aligner"].get("options", {}), **options}}}
+
+
+def _answer_state(alignment):
+    """(pose, score) of the last-level state the answer is (the evidence reads these)."""
+    from bevclassic import integrity
+
+    return min(integrity._final_states(alignment), key=lambda ps: ps[0].distance(alignment.pose))
+
+
+def test_corridor_search_takes_back_a_slid_answer(tmp_path):
+    """A perfect query of a corridor (tuning seed 9, sample 9 of the clean level): the coarser levels
+    lose the truth's basin to a placement 13 m along the road, and the block search ends there, unsure
+    (confidence 0); the last-level search along the answer's road finds the truth and replaces it. The
+    replaced answer is one of the last level's states (what the p_2m evidence reads) with the corridor's
+    score; the slid answer stays a runner-up. With the corridor off the answer stays slid; a sure answer
+    that matches well is never searched again."""
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    ds, samples = _corridor_sample(tmp_path)
+    sample = samples["synth9_00009"]
     cfg = resolve("fast")[1]
     on = Localizer(cfg).localize_sample(ds, sample)
-    off_cfg = {**cfg, "aligner": {**cfg["aligner"], "options": {**cfg["aligner"].get("options", {}),
-                                                                 "corridor_reach_m": 0.0}}}
-    off = Localizer(off_cfg).localize_sample(ds, sample)
-    assert off.pose.distance(sample.pose) > 10.0
+    off = Localizer(_with_aligner(cfg, corridor_reach_m=0.0)).localize_sample(ds, sample)
+    assert off.pose.distance(sample.pose) > 10.0 and off.alignment.confidence < 0.05
     assert on.pose.distance(sample.pose) < 0.5 and math.degrees(on.pose.yaw_error(sample.pose)) < 0.5
     corridor = on.alignment.debug["corridor"]
     assert corridor["replaced"] and corridor["best_score"] > corridor["answer_score"] + 0.005
     assert "corridor" not in off.alignment.debug
-    # the slid answer stays among the runners-up, with its own last-level score
+    pose, score = _answer_state(on.alignment)
+    assert pose.distance(on.pose) < 0.01 and score == pytest.approx(corridor["best_score"])  # debug rounds to 1 cm
     assert any(p.distance(off.pose) < 1.0 for p, _s, _s0 in on.alignment.debug["alternatives"])
-    sure = [s for s in ds if s.id == "synth9_00000"][0]
-    res = Localizer(cfg).localize_sample(ds, sure)
-    assert res.alignment.confidence >= 0.05 and "corridor" not in res.alignment.debug
+    sure = Localizer(cfg).localize_sample(ds, samples["synth9_00000"])
+    assert sure.pose.distance(samples["synth9_00000"].pose) < 0.5
+    assert sure.alignment.confidence >= 0.05 and _answer_state(sure.alignment)[1] >= 0.8  # the score gate passes
+    assert "corridor" not in sure.alignment.debug
+
+
+def test_corridor_search_with_every_variance_mode_and_one_level(tmp_path):
+    """The centre variance belongs to one window, so the corridor's points are searched one at a time
+    there (they crashed as one shared canvas); a one-level search has no last level to search the
+    corridor at and runs without it."""
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    ds, samples = _corridor_sample(tmp_path)
+    sample = samples["synth9_00009"]
+    cfg = resolve("fast")[1]
+    for variance in ("last", "centre"):
+        res = Localizer(_with_aligner(cfg, refine_variance=variance, marking_reach="valid")).localize_sample(ds, sample)
+        assert res.ok and "corridor" in res.alignment.debug, variance
+    one = Localizer(_with_aligner(cfg, resolutions=[2.0], heading_steps_deg=[3.0], refine_radius_m=[])
+                    ).localize_sample(ds, sample)
+    assert one.ok and "corridor" not in one.alignment.debug
 
 
 def test_corridor_options_are_checked():
-    """The corridor search's options have ranges; a one-level search (no finer level to search the
-    corridor at) runs without it."""
+    """The corridor search's options have ranges."""
     from bevclassic.alignment.correlation import CorrelationAligner
 
-    one = CorrelationAligner.Config(resolutions=(2.0,), heading_steps_deg=(3.0,), refine_radius_m=())
-    assert one.corridor_reach_m > 0  # the default stands; the search simply has no finer level
     for key, value in (("corridor_reach_m", -1.0), ("corridor_below", 1.5), ("corridor_margin", -0.1),
                        ("corridor_min_score", 2.0)):
         with pytest.raises(ValueError, match=key):

@@ -19,7 +19,8 @@ parabolic fits.
   Without seeds all headings are swept. The coarse
   stage's pose is usually right when its cell is: that basin stays the answer unless
   another hypothesis (another basin of the block, the reversed heading, a mode further
-  along the road) beats it at the last level by more than ``seed_margin``.
+  along the road) beats it at the last level by more than ``seed_margin`` (an unsure answer:
+  see Corridor).
 * Unknown query pixels do not count (masked NCC, :mod:`bevclassic.ncc`); the multi-class
   score is the joint NCC of the stacked, weighted classes. The marking classes weigh
   ``DEFAULT_CLASS_WEIGHTS`` (10x the areas: they place a query along a road), and at
@@ -37,10 +38,14 @@ parabolic fits.
 * Corridor: an unsure answer that matches well (level-0 confidence below ``corridor_below``,
   last-level score at least ``corridor_min_score``) is searched again at the last level along
   its road, +-``corridor_reach_m`` either way, at its heading and its reverse, on one canvas per
-  direction; a basin there that beats the answer's own (on the same canvas) by more than
-  ``corridor_margin`` replaces it. In a corridor level 0 ranks the truth's basin below peaks slid
-  along the road, so it never reaches the finer levels; a clean query keeps the 0.5 m margin
-  that tells them apart, a noisy one mostly does not (``eval/results/fine_notes.md``).
+  direction. A basin there that beats both the answer's score and the answer's basin re-scored
+  on that canvas by more than ``corridor_margin`` replaces it (as the block search refined it,
+  when it did): for these answers the corridor margin stands in for ``seed_margin``. In a
+  corridor the coarser levels lose the truth's basin to peaks slid along the road (level 0 ranks
+  it low, or level 1 slides it and the last level's cut drops it); a clean query keeps the 0.5 m
+  margin that tells them apart, a noisy one mostly does not (``eval/results/fine_notes.md``).
+  The corridor's placement joins the last level's states and the alternatives; one at a heading
+  level 0 never swept has level-0 score 0, so a reversed answer reports confidence 0.
 * Cost: about 70-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
 * ``Alignment.debug["alternatives"]``: the other distinct last-level hypotheses, best
   first, as (pose, last-level score, level-0 score), the answer excluded.
@@ -248,22 +253,33 @@ def _variance_mode(cfg: "CorrelationAligner.Config", li: int) -> str:
     return "shared" if cfg.refine_variance == "shared" else "exact"
 
 
-def _last_level(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
-                cfg: "CorrelationAligner.Config", starts, radius_m: float) -> list[list]:
+def _last_level_from(window, classes, weights, levels: list, region: SearchRegion, starts, radius_m: float,
+                     cfg: "CorrelationAligner.Config") -> list[list]:
     """The last level's local search (+-``radius_m``) from the points of each ``(yaw_deg, xys)`` of
-    ``starts``, one canvas per heading: one list of states per start (the diagnoses' shared body)."""
-    if len(cfg.resolutions) < 2:
-        raise ValueError("the aligner has one level only: no local last-level search")
-    classes, weights, levels = _prepare_levels(query, window, cfg)
+    ``starts`` inside the region: one canvas per heading (per point with the centre variance, which
+    belongs to one window), one list of states per start. The body of the corridor search and of
+    the diagnoses."""
     li = len(levels) - 1
-    region = search_region(window, grid, candidate)
     steps = cfg.heading_steps_deg
+    variance = _variance_mode(cfg, li)
     out = []
     for yaw_deg, xys in starts:
         xys = [xy for xy in np.asarray(xys, float).reshape(-1, 2) if region.contains(xy[None])[0]]
-        out.append(_refine_shared(window, classes, weights, levels[li], region, yaw_deg, xys, float(steps[li]),
-                                  float(steps[li - 1]), radius_m, cfg, _variance_mode(cfg, li)) if xys else [])
+        groups = [[xy] for xy in xys] if variance == "centre" else ([xys] if xys else [])
+        out.append([st for g in groups for st in _refine_shared(window, classes, weights, levels[li], region, yaw_deg,
+                                                               g, float(steps[li]), float(steps[li - 1]), radius_m,
+                                                               cfg, variance)])
     return out
+
+
+def _last_level(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
+                cfg: "CorrelationAligner.Config", starts, radius_m: float) -> list[list]:
+    """:func:`_last_level_from` on the candidate's block, the levels prepared here (the diagnoses)."""
+    if len(cfg.resolutions) < 2:
+        raise ValueError("the aligner has one level only: no local last-level search")
+    classes, weights, levels = _prepare_levels(query, window, cfg)
+    return _last_level_from(window, classes, weights, levels, search_region(window, grid, candidate), starts,
+                            radius_m, cfg)
 
 
 def last_level_peak_near(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
@@ -290,11 +306,12 @@ def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid,
     if not (reach_m >= 0 and step_m > 0 and radius_m > 0) or 2.0 * radius_m < step_m:
         raise ValueError(f"reach_m >= 0, step_m > 0 and radius_m >= step_m / 2 (the points' windows must "
                          f"cover the line), got {reach_m}, {step_m}, {radius_m}")
-    pts = _corridor_line(pose, reach_m, step_m)
-    yaw = math.degrees(pose.yaw)
-    runs = _last_level(query, window, grid, candidate, cfg, [(yaw, pts), (yaw + 180.0, pts)], radius_m)
-    peaks = [Peak(_state_pose(st), st[2]) for states in runs for st in states if np.isfinite(st[2])]
-    return sorted(peaks, key=lambda p: -p.score)
+    if len(cfg.resolutions) < 2:
+        raise ValueError("the aligner has one level only: no local last-level search")
+    classes, weights, levels = _prepare_levels(query, window, cfg)
+    states = _corridor_states(window, classes, weights, levels, search_region(window, grid, candidate), pose,
+                              math.degrees(pose.yaw), reach_m, step_m, radius_m, cfg)
+    return sorted((Peak(_state_pose(st), st[2]) for st in states), key=lambda p: -p.score)
 
 
 def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion, seeds: list[float],
@@ -372,7 +389,8 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     if (cfg.corridor_reach_m > 0 and len(levels) > 1 and answer[2] >= cfg.corridor_min_score
             and correlation_confidence(answer[3], second) < cfg.corridor_below):
         t_corr = time.process_time()
-        corridor = _corridor_states(window, classes, weights, levels[-1], region, answer, steps, cfg)
+        corridor = _corridor_states(window, classes, weights, levels, region, _state_pose(answer), answer[0],
+                                    cfg.corridor_reach_m, CORRIDOR_STEP_M, CORRIDOR_RADIUS_M, cfg)
         # the answer's own basin on the corridor's canvas: the comparison is made on one canvas
         # (a basin re-searched on another canvas moves by ~0.01), and against the answer's own
         # score too, so only a clearly better basin elsewhere on the road replaces it
@@ -382,16 +400,26 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
         if own:
             debug["corridor"]["own_score"] = max(st[2] for st in own)
         if rivals:
-            best = max(rivals, key=lambda st: st[2])
+            found = max(rivals, key=lambda st: st[2])
             bar = max([answer[2]] + [st[2] for st in own])
-            replaced = best[2] > bar + cfg.corridor_margin
-            debug["corridor"].update(best_score=best[2], replaced=replaced)
+            replaced = found[2] > bar + cfg.corridor_margin
+            debug["corridor"].update(best_score=found[2], replaced=replaced)
+            # that basin as the block search refined it, if it did (its own window and level-0
+            # score), else the corridor's placement with the level-0 score near it
+            known = [st for st in states if _same_basin(st, found)]
+            if known and max(st[2] for st in known) >= found[2] - CORRIDOR_SAME_TOL:
+                best = max(known, key=lambda st: st[2])
+            else:
+                best = (found[0], found[1], found[2],
+                        _level0_near(vol, yaws, xy0, _state_pose(found), steps[0], lv0.resolution), False)
+                states = states + [best]
+                # the last level's states are what the evidence reads (p_2m): the corridor's
+                # placement is one of them
+                li = len(levels) - 1
+                debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
             if replaced:
-                # its level-0 score: the level-0 volume's best within a level-0 step of it
-                s0 = _level0_near(vol, yaws, xy0, _state_pose(best), steps[0], lv0.resolution)
-                answer = (best[0], best[1], best[2], s0, False)
+                answer = best
                 second = _second_peak(vol, yaws, xy0, _state_pose(answer), cfg)
-            states = states + [best]
         debug["corridor"]["process_s"] = time.process_time() - t_corr
     yaw_deg, xy, score, s0, _ = answer
     peak = Peak(_state_pose(answer), score)
@@ -421,6 +449,9 @@ def _level0_near(vol: np.ndarray, yaws: np.ndarray, xy0: np.ndarray, pose: Pose2
 #: the corridor search's points along the road, and each point's window (the window must
 #: cover the gap between two points)
 CORRIDOR_STEP_M, CORRIDOR_RADIUS_M = 3.0, 2.0
+#: a basin the block search refined stands for the corridor's placement of it unless the corridor
+#: scores it higher by more than this (two canvases score one basin ~0.01 apart)
+CORRIDOR_SAME_TOL = 0.01
 
 
 def _corridor_line(pose: Pose2D, reach_m: float, step_m: float) -> np.ndarray:
@@ -436,20 +467,15 @@ def _same_basin(st, other) -> bool:
                 and _circ_diff_deg(st[0], other[0]) < _SAME_BASIN_DEG)
 
 
-def _corridor_states(window, classes, weights, level: _Level, region: SearchRegion, answer, steps, cfg) -> list:
-    """The last level's placements along the answer's road, either way (``corridor_reach_m``), at the
-    answer's heading and its reverse: one state (yaw, xy, score, level-0 score 0, not the seed's)
-    per point inside the region with a finite score."""
-    pose = _state_pose(answer)
-    pts = [xy for xy in _corridor_line(pose, cfg.corridor_reach_m, CORRIDOR_STEP_M) if region.contains(xy[None])[0]]
-    if not pts:
-        return []
-    out = []
-    for yaw_deg in (answer[0], answer[0] + 180.0):
-        res = _refine_shared(window, classes, weights, level, region, yaw_deg, pts, float(steps[-1]),
-                             float(steps[-2]), CORRIDOR_RADIUS_M, cfg, _variance_mode(cfg, len(steps) - 1))
-        out += [(y, xy, sc, 0.0, False) for y, xy, sc in res if np.isfinite(sc)]
-    return out
+def _corridor_states(window, classes, weights, levels: list, region: SearchRegion, pose: Pose2D, yaw_deg: float,
+                     reach_m: float, step_m: float, radius_m: float, cfg) -> list:
+    """The last level's placements along the road through ``pose`` (:func:`_corridor_line`), at
+    ``yaw_deg`` and its reverse: one state (yaw, xy, score, level-0 score 0, not the seed's) per point
+    inside the region with a finite score."""
+    pts = _corridor_line(pose, reach_m, step_m)
+    runs = _last_level_from(window, classes, weights, levels, region, [(yaw_deg, pts), (yaw_deg + 180.0, pts)],
+                            radius_m, cfg)
+    return [(y, xy, sc, 0.0, False) for states in runs for y, xy, sc in states if np.isfinite(sc)]
 
 
 def _state_pose(st) -> Pose2D:
@@ -476,8 +502,7 @@ def _alternatives(states: list, answer) -> list[tuple[Pose2D, float, float]]:
     kept = [answer]
     out = []
     for st in sorted(states, key=lambda st: -st[2]):
-        if any(np.hypot(*(np.asarray(st[1]) - k[1])) < _SAME_BASIN_M
-               and _circ_diff_deg(st[0], k[0]) < _SAME_BASIN_DEG for k in kept):
+        if any(_same_basin(st, k) for k in kept):
             continue
         kept.append(st)
         out.append((_state_pose(st), float(st[2]), float(st[3])))
@@ -670,17 +695,19 @@ class CorrelationAligner:
         #: pose matched 180 deg turned has no seed near the truth); off by default, as measured
         #: in eval/results/fine.md
         seed_flip: bool = False
-        #: an unsure answer (confidence below ``corridor_below``) that matches well (last-level
-        #: score at least ``corridor_min_score``) is searched again at the last level along its
-        #: road, +-this many metres either way, at its heading and its reverse; the corridor's
-        #: best placement replaces it when it scores more than ``corridor_margin`` higher (0 =
-        #: off). Where a road looks alike further along, level 0 ranks the truth's basin below
-        #: slid peaks and never refines it; only a query that matches well keeps the 0.5 m
-        #: margin that tells the truth from the slide (eval/results/fine_notes.md). A one-level
-        #: search has no finer level to search it at: no corridor
+        #: an unsure, well-matching answer is searched again at the last level along its road,
+        #: +-this many metres either way, at its heading and its reverse (0 = off; a one-level
+        #: search has no finer level to do it at). Where a road looks alike further along, the
+        #: coarser levels lose the truth's basin to slid peaks before the last level sees it
         corridor_reach_m: float = option(40.0, ge=0.0, le=200.0)
+        #: ... only when the answer's level-0 confidence is below this
         corridor_below: float = option(0.05, ge=0.0, le=1.0)
+        #: ... and its last-level score at least this (a noisy query's 0.5 m score no longer
+        #: tells the truth from the slide: eval/results/fine_notes.md)
         corridor_min_score: float = option(0.8, ge=-1.0, le=1.0)
+        #: a basin on the road replaces the answer when it scores more than this above both the
+        #: answer's score and the answer's basin re-scored on the corridor's canvas (for these
+        #: unsure answers it stands in for ``seed_margin``)
         corridor_margin: float = option(0.005, ge=0.0, le=1.0)
         #: ignore the candidate's heading seeds and sweep all headings
         ignore_seeds: bool = False
@@ -773,7 +800,7 @@ class CorrelationAligner:
 
 def correlation_confidence(best: float, second: float) -> float:
     """Map the level-0 peak ratio to [0, 1] (see the module docstring)."""
-    if best <= 0:
+    if best <= 1e-9:  # no level-0 evidence (a corridor answer at a heading level 0 never swept)
         return 0.0
     return float(np.clip((1.0 - max(second, 0.0) / best) / CONFIDENCE_SCALE, 0.0, 1.0))
 
