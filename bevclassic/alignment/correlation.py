@@ -46,7 +46,8 @@ parabolic fits.
   margin that tells them apart, a noisy one mostly does not (``eval/results/fine_notes.md``).
   The corridor's placement joins the last level's states and the alternatives; one at a heading
   level 0 never swept has level-0 score 0, so a reversed answer reports confidence 0.
-* Cost: about 70-130 ms per query seeded, 0.4 s for a full 360 deg sweep (one core).
+* Cost (one core, ``eval/bench_fine.py``): about 20-40 ms per query seeded, a corridor search
+  about 40 ms more where it runs (a few per cent of the queries); 0.4 s for a full 360 deg sweep.
 * ``Alignment.debug["alternatives"]``: the other distinct last-level hypotheses, best
   first, as (pose, last-level score, level-0 score), the answer excluded.
 
