@@ -34,12 +34,16 @@ def run(args) -> int:
     from ..config import parse_overrides
     from ..dataset import validate_dataset
     from ..errors import ConfigError
+    from ..localizer import Localizer
     from ..presets import resolve
     from ..registry import query_resolutions
 
     try:
         _, config = resolve(args.preset, parse_overrides(args.overrides))
         resolutions = query_resolutions(config)
+        # every stage's name and options, as eval checks them: an aligner option out of range was
+        # "valid" here and refused by eval with the same --set
+        Localizer(config)
     except ConfigError as e:
         print(f"bevclassic validate: error: {e}", file=sys.stderr)
         return 2
