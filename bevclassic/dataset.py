@@ -871,17 +871,28 @@ class DatasetWriter:
     Examples
     --------
     >>> w = DatasetWriter(out, classes=CLASSES, grid_cells=10)      # doctest: +SKIP
-    >>> w.add_map("town", map_raster)                               # doctest: +SKIP
-    >>> w.add_sample(Sample(...), query=bev)                        # doctest: +SKIP
+    >>> rel = w.add_map("town", map_raster)                         # doctest: +SKIP
+    >>> q, valid = w.write_query("s0", bev)                         # doctest: +SKIP
+    >>> w.add_sample(Sample("s0", rel, pose=pose, query=q, query_valid=valid))  # doctest: +SKIP
     >>> w.close()                                                   # doctest: +SKIP
+
+    ``cell_m`` (metres) writes the format's cells of a fixed edge in place of ``grid_cells``
+    (windows of any size, a whole city map).
     """
 
     def __init__(self, root: str | Path, *, classes: Sequence[str] = CLASSES, grid_cells: int = 10,
-                 overwrite: bool = False, allow_outside_paths: bool = False):
+                 cell_m: float | None = None, overwrite: bool = False, allow_outside_paths: bool = False):
         from ._io import FolderLock
 
         self.root = Path(root)
-        self.header = DatasetHeader(tuple(classes), int(grid_cells))
+        # as the reader checks them: grid_cells=0 wrote a dataset.json that Dataset refuses, 2.7 was cut to 2
+        if isinstance(grid_cells, bool) or not isinstance(grid_cells, (int, np.integer)) or grid_cells < 1:
+            raise ValueError(f"grid_cells must be a positive integer, got {grid_cells!r}")
+        if cell_m is not None and (isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.number))
+                                   or not math.isfinite(cell_m) or cell_m <= 0):
+            raise ValueError(f"cell_m must be a positive number of metres, got {cell_m!r}")
+        self.header = DatasetHeader(tuple(classes), int(grid_cells),
+                                    cell_m=None if cell_m is None else float(cell_m))
         # before the lock file is made (never in someone's folder), and a running build named (read-only)
         self.check_target(self.root, overwrite=overwrite)
         self.root.mkdir(parents=True, exist_ok=True)

@@ -28,3 +28,27 @@ def test_validate_refuses_the_stage_options_eval_refuses(tmp_path, capsys, overr
     assert named in err and "valid" not in out
     assert main(["validate", str(root)]) == 0  # the dataset itself is valid
 
+
+# --- DatasetWriter: the header it writes is one its reader takes -----------------------------------
+def test_dataset_writer_refuses_a_grid_its_reader_refuses_and_writes_cell_m(tmp_path):
+    from bevclassic.dataset import Dataset, DatasetWriter
+
+    for i, bad in enumerate([0, 2.7, True, "10"]):
+        # 0 wrote "grid_cells": 0 (Dataset then refused it), 2.7 wrote 2, True wrote 1
+        with pytest.raises(ValueError, match="grid_cells must be a positive integer"):
+            DatasetWriter(tmp_path / f"g{i}", grid_cells=bad)
+        assert not (tmp_path / f"g{i}").exists()
+    for i, bad in enumerate([0, -50, float("nan"), "50"]):
+        with pytest.raises(ValueError, match="cell_m must be a positive number"):
+            DatasetWriter(tmp_path / f"c{i}", cell_m=bad)
+    # the format's cells of a fixed edge: the tests wrote dataset.json by hand to get them
+    _hand_made(tmp_path / "src")
+    src = Dataset(tmp_path / "src")
+    with DatasetWriter(tmp_path / "city", cell_m=50) as w:
+        rel = w.add_map("town", src.load_map("maps/town.png"))
+        q, valid = w.write_query("s1", src.load_query(src["s1"]))
+        w.add_sample({"id": "s1", "map": rel, "pose": src["s1"].pose.to_dict(), "query": q})
+    head = json.loads((tmp_path / "city" / "dataset.json").read_text())
+    assert head["cell_m"] == 50.0 and "grid_cells" not in head
+    ds = Dataset(tmp_path / "city")
+    assert ds.grid(ds["s1"]).shape == (4, 6)  # the 300 m x 200 m map in 50 m cells
