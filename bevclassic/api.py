@@ -138,7 +138,8 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     preset, overrides :
         The localizer configuration (:func:`bevclassic.presets.resolve`: a preset name, a
         JSON file or a mapping such as ``bc.preset("accurate")``; default: the ``fast``
-        preset), used when no ``localizer`` is given (with one, they are refused: its
+        preset; ``overrides`` as ``--set`` spells them, ``{"aligner.options.corridor_reach_m": 60}``,
+        or nested), used when no ``localizer`` is given (with one, they are refused: its
         configuration is the one used).
     localizer : Localizer, optional
         Reuse one across calls (its stages are built once).

@@ -11,6 +11,7 @@ weights >= 0; fractions in [0, 1]; resolutions > 0; ints >= 0).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import json
@@ -23,7 +24,7 @@ from typing import Any, Iterator, Mapping
 from ._io import json_loads
 from .errors import ConfigError
 
-__all__ = ["from_mapping", "to_mapping", "parse_overrides", "apply_overrides", "fields_of", "Range",
+__all__ = ["from_mapping", "to_mapping", "parse_overrides", "expand_dotted", "apply_overrides", "fields_of", "Range",
            "option", "option_range", "check_options", "NAME_RULES", "load_config_json"]
 
 
@@ -306,25 +307,42 @@ def parse_overrides(items: list[str] | None) -> dict:
         if "=" not in item:
             raise ConfigError(f"override {item!r} must look like key=value")
         key, text = item.split("=", 1)
-        parts = key.strip().split(".")
-        if not all(parts):
-            raise ConfigError(f"override {item!r} has an empty key part")
-        node = out
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {item!r} conflicts with an earlier one")
-        value, last = _parse_value(text, key.strip()), parts[-1]
-        earlier = node.get(last)
-        # a later object merges into the earlier keys: `a.options.x=1 --set a.options={"y": 2}` dropped x
-        # without a word; a plain value in place of earlier keys is a conflict, as the other order is
-        if isinstance(earlier, dict) and isinstance(value, dict):
-            value = apply_overrides(earlier, value)
-        elif isinstance(earlier, dict) and earlier:
-            raise ConfigError(f"override {item!r} conflicts with an earlier one (it would replace "
-                              f"{key.strip()}.{sorted(earlier)[0]} ...)")
-        node[last] = value
+        _set_dotted(out, key.strip(), _parse_value(text, key.strip()), repr(item))
     return out
+
+
+def expand_dotted(overrides: Mapping) -> dict:
+    """A mapping of overrides whose keys may be dotted (``{"aligner.options.blur_m": [1, 1, 1]}``,
+    the ``--set`` spelling from Python) -> the nested dict :func:`apply_overrides` merges."""
+    out: dict = {}
+    for key, value in overrides.items():
+        if not isinstance(key, str):
+            raise ConfigError(f"override keys are strings, got {key!r}")
+        # a copy: a later dotted key would set its part inside the caller's own nested dict
+        _set_dotted(out, key, copy.deepcopy(value), repr(key))
+    return out
+
+
+def _set_dotted(out: dict, key: str, value: Any, item: str) -> None:
+    """Put ``value`` at dotted ``key`` of ``out`` (``item``: the override as the user wrote it)."""
+    parts = key.split(".")
+    if not all(parts):
+        raise ConfigError(f"override {item} has an empty key part")
+    node = out
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {item} conflicts with an earlier one")
+    last = parts[-1]
+    earlier = node.get(last)
+    # a later object merges into the earlier keys: `a.options.x=1 --set a.options={"y": 2}` dropped x
+    # without a word; a plain value in place of earlier keys is a conflict, as the other order is
+    if isinstance(earlier, dict) and isinstance(value, Mapping):
+        value = apply_overrides(earlier, value)
+    elif isinstance(earlier, dict) and earlier:
+        raise ConfigError(f"override {item} conflicts with an earlier one (it would replace "
+                          f"{key}.{sorted(earlier)[0]} ...)")
+    node[last] = value
 
 
 def apply_overrides(base: Mapping, overrides: Mapping) -> dict:

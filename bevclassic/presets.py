@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Mapping
 
-from .config import apply_overrides, load_config_json
+from .config import apply_overrides, expand_dotted, load_config_json
 from .errors import ConfigError
 
 __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "write_mirror"]
@@ -142,7 +142,8 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     if overrides is not None and not isinstance(overrides, Mapping):  # a list of "k=v" strings, the CLI's form
         raise ConfigError(f"overrides must be a mapping of dotted keys to values (e.g. {{'frames': 2}}), got "
                           f"{type(overrides).__name__} {overrides!r:.60}")
-    merged = apply_overrides(base, overrides or {})
+    # dotted keys, as the message above and --set spell them: {'aligner.name': 'orb'} was "unknown key"
+    merged = apply_overrides(base, expand_dotted(overrides or {}))
     cfg = LocalizerConfig.from_mapping(merged)
     return label, cfg.to_mapping()
 

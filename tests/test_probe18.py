@@ -52,3 +52,30 @@ def test_dataset_writer_refuses_a_grid_its_reader_refuses_and_writes_cell_m(tmp_
     assert head["cell_m"] == 50.0 and "grid_cells" not in head
     ds = Dataset(tmp_path / "city")
     assert ds.grid(ds["s1"]).shape == (4, 6)  # the 300 m x 200 m map in 50 m cells
+
+
+# --- overrides from Python: the dotted keys of --set, as the refusal of a list says ----------------
+def test_overrides_take_dotted_keys_as_set_does(tmp_path):
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    # "unknown key 'aligner.name'; did you mean 'aligner'?", though the message for a list of "k=v"
+    # strings asks for "a mapping of dotted keys to values"
+    _, cfg = resolve("fast", {"aligner.name": "orb"})
+    assert cfg["aligner"]["name"] == "orb" and "corridor_reach_m" not in cfg["aligner"]["options"]
+    _, cfg = resolve("fast", {"aligner.options.corridor_reach_m": 60, "frames": 2})
+    assert cfg["aligner"]["name"] == "correlation" and cfg["aligner"]["options"]["corridor_reach_m"] == 60
+    assert cfg["frames"] == 2
+    with pytest.raises(ConfigError, match="corridor_reach_m: 500.0 is out of range"):
+        Localizer(resolve("fast", {"aligner.options.corridor_reach_m": 500})[1])
+    # nested and dotted keys together merge, and the caller's own dict is left as it was
+    mine = {"aligner": {"options": {"corridor_below": 0.5}}, "aligner.options.corridor_margin": 0.01}
+    _, cfg = resolve("fast", mine)
+    assert cfg["aligner"]["options"]["corridor_below"] == 0.5
+    assert cfg["aligner"]["options"]["corridor_margin"] == 0.01
+    assert mine == {"aligner": {"options": {"corridor_below": 0.5}}, "aligner.options.corridor_margin": 0.01}
+    with pytest.raises(ConfigError, match="empty key part"):
+        resolve("fast", {"aligner..name": "orb"})
+    with pytest.raises(ConfigError, match="conflicts with an earlier one"):
+        resolve("fast", {"frames": 2, "frames.x": 1})
