@@ -120,7 +120,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
              resolution: float | None = None, bounds: Sequence[float] | None = None,
              query_resolution: float | None = None, query_valid: np.ndarray | None = None,
              classes: Sequence[str] = CLASSES, window: Sequence[float] | None = None,
-             grid_cells: int = 10, preset: str | Mapping | None = None, overrides: Mapping | None = None,
+             grid_cells: int | tuple[int, int] | None = None, cell_m: float | None = None, preset: str | Mapping | None = None, overrides: Mapping | None = None,
              localizer=None):
     """Localize one BEV query on a map: the whole pipeline in one call.
 
@@ -134,7 +134,10 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         MapRaster they must agree with it).
     window : (x_min, y_min, x_max, y_max), optional
         The search region in world metres (default: the whole map), cut into
-        ``grid_cells x grid_cells`` cells for the coarse stage.
+        ``grid_cells x grid_cells`` cells for the coarse stage (default 10; ``(rows, cols)``
+        for another shape), or, with ``cell_m``, into cells of that edge in metres (the
+        dataset format's ``cell_m``: windows of any size, a whole city map; the window's
+        edges must be whole multiples of it). Give one of the two.
     preset, overrides :
         The localizer configuration (:func:`bevclassic.presets.resolve`: a preset name, a
         JSON file or a mapping such as ``bc.preset("accurate")``; default: the ``fast``
@@ -166,13 +169,22 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     elif not isinstance(localizer, Localizer):  # a preset name here was "'str' object has no attribute"
         raise TypeError(f"localizer must be a bc.Localizer, got {type(localizer).__name__} {localizer!r:.60}; "
                         "a preset by name is preset=...")
-    grid = SearchGrid(tuple(float(v) for v in (window if window is not None else m.bounds)), grid_cells)
+    bounds = tuple(float(v) for v in (window if window is not None else m.bounds))
+    if cell_m is not None:  # the format's cells of a fixed edge (a dataset.json with cell_m)
+        if grid_cells is not None:
+            raise ValueError(f"give grid_cells or cell_m, not both (got {grid_cells!r} and {cell_m!r})")
+        if isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.number)):
+            raise ValueError(f"cell_m must be a positive number of metres, got {cell_m!r}")
+        grid = SearchGrid.of_cell_size(bounds, float(cell_m))
+    else:
+        grid = SearchGrid(bounds, 10 if grid_cells is None else grid_cells)
     if not m.frame.contains(grid.window):
         raise ValueError(f"window {grid.window} is not inside the map bounds {m.bounds}")
     # as the dataset reader's check: finer cells mean nothing, and the per-cell score arrays grow without
     # bound (grid_cells=100000 asked numpy for 74.5 GiB)
     if min(grid.cell_size) < m.frame.resolution * (1 - 1e-9):
-        raise ValueError(f"grid_cells {grid_cells} cuts the window {grid.window} into cells of "
+        cut = f"cell_m {cell_m:g}" if cell_m is not None else f"grid_cells {grid.cells}"
+        raise ValueError(f"{cut} cuts the window {grid.window} into cells of "
                          f"{min(grid.cell_size):g} m, finer than the map's {m.frame.resolution:g} m pixels")
     win = m.crop(grid.window)
     return localizer.localize(SensorInput(sensors={}, context={}, query=q), win, grid)

@@ -79,3 +79,26 @@ def test_overrides_take_dotted_keys_as_set_does(tmp_path):
         resolve("fast", {"aligner..name": "orb"})
     with pytest.raises(ConfigError, match="conflicts with an earlier one"):
         resolve("fast", {"frames": 2, "frames.x": 1})
+
+
+# --- bc.localize: the format's cell_m (cells of a fixed edge) ---------------------------------------
+def test_localize_cuts_the_window_into_cells_of_cell_m(tmp_path):
+    import bevclassic as bc
+
+    _hand_made(tmp_path / "d")
+    ds = bc.Dataset(tmp_path / "d")
+    s, m = ds["s1"], ds.load_map("maps/town.png")  # 300 m x 200 m map
+    # a dataset.json with cell_m had no counterpart here: localize() got an unexpected keyword 'cell_m'
+    r = bc.localize(ds.load_query(s), m, cell_m=50)
+    assert r.retrieval.cell_scores.shape == (4, 6)
+    r = bc.localize(ds.load_query(s), m, window=(1000, 2000, 1300, 2100), cell_m=25)
+    assert r.retrieval.cell_scores.shape == (4, 12)
+    assert bc.localize(ds.load_query(s), m, grid_cells=(4, 6)).retrieval.cell_scores.shape == (4, 6)
+    with pytest.raises(ValueError, match="give grid_cells or cell_m, not both"):
+        bc.localize(ds.load_query(s), m, grid_cells=10, cell_m=50)
+    with pytest.raises(ValueError, match="edge 200 m is not a whole multiple of cell_m 70 m"):
+        bc.localize(ds.load_query(s), m, cell_m=70)
+    with pytest.raises(ValueError, match="cell_m 0.1 cuts the window .* finer than the map's 0.5 m pixels"):
+        bc.localize(ds.load_query(s), m, cell_m=0.1)
+    with pytest.raises(ValueError, match="cell_m must be a positive number"):
+        bc.localize(ds.load_query(s), m, cell_m="50")
