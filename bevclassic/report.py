@@ -160,6 +160,12 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
     from .errors import InputError
 
     folder = Path(folder)
+    if not (folder / "metrics.json").exists() and (folder / "config.json").is_file() \
+            and (folder / "predictions.jsonl").is_file():
+        # an eval stopped before scoring (Ctrl-C, a kill) was "not an eval run folder"
+        raise InputError("not scored yet: the eval that wrote this run folder stopped before it wrote metrics.json "
+                         "(interrupted?); run the same eval command again to finish it (it resumes)",
+                         file=folder / "metrics.json")
     out = []
     for name in ("metrics.json", "config.json"):
         p = folder / name

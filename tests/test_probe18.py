@@ -102,3 +102,32 @@ def test_localize_cuts_the_window_into_cells_of_cell_m(tmp_path):
         bc.localize(ds.load_query(s), m, cell_m=0.1)
     with pytest.raises(ValueError, match="cell_m must be a positive number"):
         bc.localize(ds.load_query(s), m, cell_m="50")
+
+
+# --- eval-compare on a run stopped before scoring -------------------------------------------------
+def test_eval_compare_says_a_stopped_run_is_not_scored_yet(tmp_path, capsys):
+    from bevclassic.cli import main
+    import bevclassic as bc
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    n = [0]
+
+    def stop(pred):  # Ctrl-C after the first sample's line
+        n[0] += 1
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        bc.evaluate(root, tmp_path / "r", plots=False, on_result=stop)
+    assert (tmp_path / "r" / "predictions.jsonl").read_text().count("\n") == 1
+    # it said "not an eval run folder: metrics.json not found" of the folder eval had just written
+    assert main(["eval-compare", str(tmp_path / "r")]) == 1
+    err = capsys.readouterr().err
+    assert "not scored yet" in err and "run the same eval command again" in err and "not an eval run" not in err
+    bc.evaluate(root, tmp_path / "r", plots=False)
+    assert main(["eval-compare", str(tmp_path / "r")]) == 0
+    assert "| r | fast |" in capsys.readouterr().out
+    # a folder that is no run folder is still said to be one
+    (tmp_path / "x").mkdir()
+    assert main(["eval-compare", str(tmp_path / "x")]) == 1
+    assert "not an eval run folder" in capsys.readouterr().err
