@@ -701,6 +701,9 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
     metrics, per_sample = M.score(ds, preds, ids=ids)
     metrics["preset"] = label
     metrics["frames"] = config.get("frames", 1)
+    # what top-1x1 / top-3x3 are measured on (the report sets them beside the paper's 50 m cells)
+    metrics["grid"] = ({"cell_m": ds.header.cell_m} if ds.header.cell_m is not None
+                       else {"grid_cells": ds.header.grid_cells})
     used: dict[int, int] = {}  # frames each sample was localized with (its history may be shorter)
     for i in ids:
         n = preds[i].extra.get("frames") if i in preds else None

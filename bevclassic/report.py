@@ -55,8 +55,15 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
              "- resolved config: `config.json`; every sample: `predictions.jsonl`; numbers: `metrics.json`",
              "- paper = BEVMapMatch on nuScenes val (learned BEV + learned retrieval); "
              "ours is this run's dataset, so the comparison is indicative only.", ""]
-    lines += ["## Coarse localization (grid cells)", "",
-              "| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
+    lines += ["## Coarse localization (grid cells)", ""]
+    grid = metrics.get("grid") or {}
+    if grid.get("cell_m") is not None:
+        lines += [f"Cells of {grid['cell_m']:g} m (dataset.json cell_m); the paper's are 50 m (10 x 10 on a 500 m "
+                  "window).", ""]
+    elif grid.get("grid_cells") is not None:
+        lines += [f"Each window cut into {grid['grid_cells']} x {grid['grid_cells']} cells (dataset.json grid_cells); "
+                  "the paper's: 10 x 10 cells of 50 m on a 500 m window.", ""]
+    lines += ["| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
               f"| top-1x1 | {pct(o['top1x1'])} | {PAPER['top1x1']} | {PAPER['top1x1_gt']} |",
               f"| top-3x3 | {pct(o['top3x3'])} | {PAPER['top3x3']} | {PAPER['top3x3_gt']} |", ""]
     lines += ["## Position recall", "",

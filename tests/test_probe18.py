@@ -131,3 +131,22 @@ def test_eval_compare_says_a_stopped_run_is_not_scored_yet(tmp_path, capsys):
     (tmp_path / "x").mkdir()
     assert main(["eval-compare", str(tmp_path / "x")]) == 1
     assert "not an eval run folder" in capsys.readouterr().err
+
+
+# --- report.md says which cells top-1x1 is measured on --------------------------------------------
+def test_the_report_names_the_grid_its_top1_is_measured_on(tmp_path):
+    import bevclassic as bc
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    run = bc.evaluate(root, tmp_path / "r", plots=False)
+    assert run.metrics["grid"] == {"grid_cells": 10}
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "Each window cut into 10 x 10 cells (dataset.json grid_cells)" in text
+    head = json.loads((root / "dataset.json").read_text())
+    del head["grid_cells"]
+    head["cell_m"] = 100  # the 300 m x 200 m map: 2 x 3 cells, set beside the paper's 50 m ones without a word
+    (root / "dataset.json").write_text(json.dumps(head))
+    run = bc.evaluate(root, tmp_path / "r100", plots=False)
+    assert json.loads((tmp_path / "r100" / "metrics.json").read_text())["grid"] == {"cell_m": 100.0}
+    assert "Cells of 100 m (dataset.json cell_m)" in (tmp_path / "r100" / "report.md").read_text()
