@@ -150,3 +150,22 @@ def test_the_report_names_the_grid_its_top1_is_measured_on(tmp_path):
     run = bc.evaluate(root, tmp_path / "r100", plots=False)
     assert json.loads((tmp_path / "r100" / "metrics.json").read_text())["grid"] == {"cell_m": 100.0}
     assert "Cells of 100 m (dataset.json cell_m)" in (tmp_path / "r100" / "report.md").read_text()
+
+
+# --- help texts say what the options take ---------------------------------------------------------
+def test_help_texts_name_what_the_options_take(capsys):
+    from bevclassic.cli import build_parser
+
+    def help_of(*cmd):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([*cmd, "--help"])
+        return " ".join(capsys.readouterr().out.split())
+
+    # --preset RUN_FOLDER works for all three (presets.resolve); only eval's help said so
+    for cmd in ("localize", "index"):
+        assert "an eval run folder (its config.json)" in help_of(cmd)
+    assert "its stages' options, the query sizes its retriever needs, the sensors its segmenter needs" in \
+        help_of("validate")
+    demo = help_of("demo")  # --level, --seed and --workers had no help at all
+    assert "(default noisy)" in demo and "seed (default 7)" in demo and "eval processes" in demo
+    assert "the split whose numbers the table shows" in help_of("eval-compare")

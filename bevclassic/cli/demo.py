@@ -18,9 +18,11 @@ from . import add_verbosity, non_negative_int, positive_int
 def add_arguments(p):
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--samples", type=positive_int, default=40, help="synthetic samples (default 40)")
-    p.add_argument("--level", default="noisy", choices=("clean", "noisy", "hard"))
-    p.add_argument("--seed", type=non_negative_int, default=7)
-    p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--level", default="noisy", choices=("clean", "noisy", "hard"),
+                   help="perception corruption of the queries (default noisy)")
+    p.add_argument("--seed", type=non_negative_int, default=7, help="town and sample seed (default 7)")
+    p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
+                   help="eval processes (default: 2, or 1 on a one-CPU machine)")
     p.add_argument("--preset", default=None, help="preset (default: the default preset)")
     p.add_argument("--fresh", action="store_true",
                    help="delete the demo's data/, eval/ and localize/ in OUT first (default: reuse the synthetic "
