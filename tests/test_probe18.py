@@ -169,3 +169,20 @@ def test_help_texts_name_what_the_options_take(capsys):
     demo = help_of("demo")  # --level, --seed and --workers had no help at all
     assert "(default noisy)" in demo and "seed (default 7)" in demo and "eval processes" in demo
     assert "the split whose numbers the table shows" in help_of("eval-compare")
+
+
+# --- demo: the preset checked before the town is built (or --fresh deletes the last one) -----------
+def test_demo_checks_its_preset_before_any_work(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    out = tmp_path / "demo"
+    # it built the synthetic town, then said "unknown preset 'nope'" (exit 1)
+    assert main(["demo", "--out", str(out), "--samples", "2", "--preset", "nope", "-q"]) == 2
+    assert "unknown preset 'nope'" in capsys.readouterr().err and not out.exists()
+    (out / "data").mkdir(parents=True)
+    (out / "data" / "synth.json").write_text("{}")  # the demo's own cache, from an earlier run
+    (out / "data" / "kept").write_text("x")
+    for bad in (["--preset", "nope"], ["--preset", str(tmp_path / "missing.json")]):
+        assert main(["demo", "--out", str(out), "--samples", "2", "--fresh", *bad, "-q"]) == 2
+        capsys.readouterr()
+        assert (out / "data" / "kept").read_text() == "x"  # --fresh deleted data/ before the preset failed

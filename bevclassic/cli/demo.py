@@ -55,6 +55,16 @@ def run(args) -> int:
     if args.samples < 1 or args.workers < 1:
         print("bevclassic demo: error: --samples and --workers must be >= 1", file=sys.stderr)
         return 2
+    from ..errors import ConfigError
+    from ..localizer import Localizer
+    from ..presets import resolve
+
+    try:  # before any work: a misspelt preset failed after the town was built (or --fresh had deleted it)
+        label, config = resolve(args.preset)
+        Localizer(config)
+    except ConfigError as e:
+        print(f"bevclassic demo: error: {e}", file=sys.stderr)
+        return 2
     out = check_out_dir(args.out)
     mine = [out / n for n in _DEMO_PARTS]
     strangers = sorted(p.name for p in out.iterdir() if p not in mine and p.name not in LOCK_NAMES) \
@@ -83,15 +93,14 @@ def run(args) -> int:
     # one demo per --out: a second one deleted the first's eval/ (its run.lock with it) and data/ under it,
     # and the first failed with "eval/predictions.jsonl: file not found"
     with FolderLock(out, name=DEMO_LOCK):
-        return _run(args, out, mine)
+        return _run(args, out, mine, label, config)
 
 
-def _run(args, out: Path, mine: list[Path]) -> int:
+def _run(args, out: Path, mine: list[Path], label: str, config: dict) -> int:
     from ..dataset import Dataset
     from ..debug import write_bundle
     from ..evaluation import evaluate, run_summary
     from ..localizer import Localizer
-    from ..presets import resolve
     from .eval import print_table
 
     if args.fresh:
@@ -107,7 +116,6 @@ def _run(args, out: Path, mine: list[Path]) -> int:
             shutil.rmtree(data)
         print(f"generating a synthetic town: {args.samples} samples, level {args.level} -> {data}")
         write_dataset(data, seed=args.seed, samples=args.samples, level=args.level)
-    label, config = resolve(args.preset)
     if (out / "eval").exists():  # the demo re-runs from scratch (a minute); only the data is cached
         shutil.rmtree(out / "eval")
     print(f"evaluating with preset '{label}' ({args.workers} worker(s)) -> {out / 'eval'}")
