@@ -186,3 +186,23 @@ def test_demo_checks_its_preset_before_any_work(tmp_path, capsys):
         assert main(["demo", "--out", str(out), "--samples", "2", "--fresh", *bad, "-q"]) == 2
         capsys.readouterr()
         assert (out / "data" / "kept").read_text() == "x"  # --fresh deleted data/ before the preset failed
+
+
+# --- bev --camera-set without cameras: refused, not ignored -----------------------------------------
+def test_bev_camera_set_on_a_sweep_without_cameras_is_refused(tmp_path, capsys):
+    import numpy as np
+
+    from bevclassic.cli import main
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-20, 20, (4000, 2)), rng.uniform(-1.8, -1.6, 4000)].astype(np.float32)
+    np.save(tmp_path / "sweep.npy", pts)
+    out = tmp_path / "o"
+    # the option (here a typo) was dropped without a word and the lidar BEV written, exit 0
+    assert main(["bev", str(tmp_path / "sweep.npy"), "--out", str(out), "--camera-set", "camera.ipm.max_rnge_m=30",
+                 "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "--camera-set camera.ipm.max_rnge_m=30 applies to a sample with sensors.cameras" in err
+    assert not out.exists()
+    assert main(["bev", str(tmp_path / "sweep.npy"), "--out", str(out), "-q"]) == 0
+    assert (out / "bev.png").is_file()

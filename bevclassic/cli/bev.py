@@ -145,6 +145,12 @@ def run(args) -> int:
     out = check_out_dir(args.out)
     check_own_folder(out, "bev.json", "bev output folder")  # before the folder and its lock are made
     inputs, name = _load_input(args)  # the arguments checked (no folder made for a wrong one); read below
+    if getattr(args, "camera_set", None) and not inputs.sensors.get("cameras"):
+        # the camera section runs only for a sample with cameras: the options (a typo too) were ignored
+        from ..errors import InputError
+
+        raise InputError(f"--camera-set {' '.join(args.camera_set)} applies to a sample with sensors.cameras; "
+                         f"{name} has none (its BEV is the lidar's alone)", file=Path(args.source))
     options = parse_overrides(args.set)
     if args.history is not None:
         options["max_history"] = args.history
