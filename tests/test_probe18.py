@@ -206,3 +206,21 @@ def test_bev_camera_set_on_a_sweep_without_cameras_is_refused(tmp_path, capsys):
     assert not out.exists()
     assert main(["bev", str(tmp_path / "sweep.npy"), "--out", str(out), "-q"]) == 0
     assert (out / "bev.png").is_file()
+
+
+# --- bev: a bad --set / --camera-set is a usage error said before any work -------------------------
+def test_bev_option_errors_are_usage_errors_before_any_picture(tmp_path, capsys):
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=41, samples=1, town_size_m=600.0, query_m=60.0, sensors=("lidar", "camera"))
+    sid = "synth41_00000"
+    out = tmp_path / "o"
+    # --camera-set nope=1 failed in the camera section after the lidar BEV's pictures were written (an
+    # incomplete bev.json left behind), exit 1
+    assert main(["bev", str(d), "--id", sid, "--out", str(out), "--camera-set", "nope=1", "-q"]) == 2
+    assert "segmenter[fusion]: unknown key 'nope'" in capsys.readouterr().err and not out.exists()
+    assert main(["bev", str(d), "--id", sid, "--out", str(out), "--set", "bev.nope=1", "-q"]) == 2  # was 1
+    assert "segmenter[lidar].bev: unknown key 'nope'" in capsys.readouterr().err and not out.exists()
+

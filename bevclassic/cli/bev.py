@@ -151,12 +151,21 @@ def run(args) -> int:
 
         raise InputError(f"--camera-set {' '.join(args.camera_set)} applies to a sample with sensors.cameras; "
                          f"{name} has none (its BEV is the lidar's alone)", file=Path(args.source))
-    options = parse_overrides(args.set)
-    if args.history is not None:
-        options["max_history"] = args.history
+    from ..errors import ConfigError
     from ..registry import create
 
-    seg = create("segmenter", "lidar", options)
+    try:  # a bad option is a usage error (exit 2), as in eval, and said before any work
+        options = parse_overrides(args.set)
+        if args.history is not None:
+            options["max_history"] = args.history
+        seg = create("segmenter", "lidar", options)
+        if getattr(args, "camera_set", None):
+            # the camera hook builds the fusion segmenter from them after the lidar BEV was written: an
+            # unknown key left a folder of lidar pictures and an incomplete bev.json
+            create("segmenter", "fusion", parse_overrides(args.camera_set))
+    except ConfigError as e:
+        print(f"bevclassic bev: error: {e}", file=sys.stderr)
+        return 2
     # one writer per folder (two runs interleaved), taken before the BEV is built: a second run is refused
     # at once, and reads the earlier run's list of files (and removes them) only while no other writes them
     with own_folder_lock(out, "bev.json", "bev output folder") as earlier:
