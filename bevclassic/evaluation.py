@@ -89,7 +89,7 @@ MAX_CELL_SCORES = 400
 TOP_CELLS = 25
 
 
-def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Prediction:
+def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float, calibrated: bool = True) -> Prediction:
     """A :class:`~bevclassic.localizer.LocalizationResult` -> one predictions.jsonl line.
 
     Besides the format's keys the line carries (ignored by other readers): ``reason``
@@ -99,7 +99,9 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Pre
     where not evaluated) for the score heat maps. On grids of more than ``MAX_CELL_SCORES``
     cells (a whole city) the line carries ``top_cells`` instead: ``[row, col, score]`` of the
     ``TOP_CELLS`` best cells, best first. :func:`evaluate` adds ``segmenter`` when the
-    configured segmenter picks one per sample (``auto``).
+    configured segmenter picks one per sample (``auto``). Without ``calibrated`` (a localizer
+    with ``calibration: none``) the line carries no ``p_2m``: the format's "absent, not zero", so
+    no integrity metric is computed from a probability nobody estimated.
     """
     extra: dict = {}
     if not result.ok:
@@ -128,12 +130,14 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Pre
         pose = None
     return Prediction(sample_id, result.cell, pose,
                       score=_round(result.score) or 0.0, ok=bool(result.ok), time_s=_round(time_s) or 0.0,
-                      extra=extra, p_2m=_round(result.p_2m, 4) or 0.0, hypotheses=tuple(result.hypotheses))
+                      extra=extra, p_2m=(_round(result.p_2m, 4) or 0.0) if calibrated else None,
+                      hypotheses=tuple(result.hypotheses))
 
 
-def _failed_prediction(sample_id: str, reason: str, *, time_s: float, cpu_s: float) -> Prediction:
+def _failed_prediction(sample_id: str, reason: str, *, time_s: float, cpu_s: float,
+                       calibrated: bool = True) -> Prediction:
     return Prediction(sample_id, None, None, score=0.0, ok=False, time_s=round(time_s, 5),
-                      extra={"reason": reason, "cpu_s": round(cpu_s, 5)}, p_2m=0.0)
+                      extra={"reason": reason, "cpu_s": round(cpu_s, 5)}, p_2m=0.0 if calibrated else None)
 
 
 def order_by_window(dataset: Dataset, samples: Sequence[Sample]) -> list[Sample]:
@@ -217,11 +221,13 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
     ds: Dataset = state["dataset"]
     loc = state["localizer"]
     t0, c0 = time.perf_counter(), time.process_time()
+    # calibration "none": p_2m stays 0 in the result, which the lines wrote as a probability (ECE 0.8)
+    calibrated = loc.config.calibration != "none"
     try:
         sample = ds[sample_id]
         result = loc.localize_sample(ds, sample)
         pred = to_prediction(sample_id, result, time_s=time.perf_counter() - t0,
-                             cpu_s=time.process_time() - c0)
+                             cpu_s=time.process_time() - c0, calibrated=calibrated)
         chosen = getattr(loc.segmenter, "chosen", None)
         if callable(chosen):  # a segmenter that picks one per sample (``auto``) says which
             pred.extra["segmenter"] = chosen(sample)
@@ -230,7 +236,8 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
         return _failed_prediction(sample_id, f"{ERROR_PREFIX}{type(exc).__name__}: {exc}{where}",
-                                  time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+                                  time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0,
+                                  calibrated=calibrated)
 
 
 def is_error(pred: Prediction) -> bool:

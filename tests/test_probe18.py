@@ -224,3 +224,23 @@ def test_bev_option_errors_are_usage_errors_before_any_picture(tmp_path, capsys)
     assert main(["bev", str(d), "--id", sid, "--out", str(out), "--set", "bev.nope=1", "-q"]) == 2  # was 1
     assert "segmenter[lidar].bev: unknown key 'nope'" in capsys.readouterr().err and not out.exists()
 
+
+# --- calibration "none": no p_2m written, so no integrity metric from a probability never estimated ----
+def test_an_uncalibrated_run_writes_no_p_2m_and_scores_no_integrity(tmp_path):
+    import bevclassic as bc
+    from bevclassic.dataset import read_predictions
+    from bevclassic.presets import resolve
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    (root / "queries" / "s0_prev.png").unlink()  # s1 localizes; s0 raises (its history frame is gone)
+    _, cfg = resolve("fast", {"calibration": "none", "frames": 2})
+    run = bc.evaluate(root, tmp_path / "r", cfg, plots=False)
+    preds = read_predictions(tmp_path / "r" / "predictions.jsonl")
+    assert run.errors == 1 and preds["s1"].pose is not None
+    # every line said "p_2m": 0.0, and the run's integrity read ECE = its hit rate, 0 % covered
+    assert all(p.p_2m is None for p in preds.values())
+    assert "integrity" not in run.metrics["splits"]["overall"]
+    assert "Integrity" not in (tmp_path / "r" / "report.md").read_text()
+    run = bc.evaluate(root, tmp_path / "r2", resolve("fast", {"frames": 2})[1], plots=False)  # calibrated: kept
+    assert run.metrics["splits"]["overall"]["integrity"]["n_with_p"] == 2
