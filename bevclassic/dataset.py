@@ -53,6 +53,12 @@ def _num(v, *, file, line, key, positive=False) -> float:
     return float(v)
 
 
+def _whole(v):
+    """A JSON number that is a whole number as an int (``10.0`` is ``10`` in JSON's data model, and
+    writers such as numpy's floats or JavaScript give it so); anything else as it is."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
 def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 4:
         raise DatasetError(f"must be [x_min, y_min, x_max, y_max], got {v!r}", file=file, line=line, key=key)
@@ -426,7 +432,7 @@ class Dataset:
             raise DatasetError("missing required key (or cell_m, cells of a fixed edge in metres): the search "
                                "window is cut into grid_cells x grid_cells cells (the paper: 10)", file=path,
                                key="grid_cells")
-        cells = d.get("grid_cells", 10)
+        cells = _whole(d.get("grid_cells", 10))
         if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
             raise DatasetError(f"must be a positive integer, got {cells!r}", file=path, key="grid_cells")
         cell_m = d.get("cell_m")
@@ -1083,6 +1089,7 @@ class Prediction:
             raise InputError("missing or non-string id", key="id", **where)
         cell = d.get("cell")
         if cell is not None:
+            cell = [_whole(v) for v in cell] if isinstance(cell, list) else cell
             if (not isinstance(cell, list) or len(cell) != 2
                     or not all(isinstance(v, int) and not isinstance(v, bool) for v in cell)):
                 raise InputError(f"must be [row, col] integers, got {cell!r}", key="cell", **where)

@@ -244,3 +244,29 @@ def test_an_uncalibrated_run_writes_no_p_2m_and_scores_no_integrity(tmp_path):
     assert "Integrity" not in (tmp_path / "r" / "report.md").read_text()
     run = bc.evaluate(root, tmp_path / "r2", resolve("fast", {"frames": 2})[1], plots=False)  # calibrated: kept
     assert run.metrics["splits"]["overall"]["integrity"]["n_with_p"] == 2
+
+
+# --- whole numbers written as 10.0 (numpy floats, JavaScript) are whole numbers --------------------
+def test_whole_numbers_written_with_a_decimal_point_are_read(tmp_path):
+    from bevclassic.dataset import Dataset, read_predictions
+    from bevclassic.errors import DatasetError, InputError
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    head = json.loads((root / "dataset.json").read_text())
+    head["grid_cells"] = 10.0  # "must be a positive integer, got 10.0", though version 1.0 was read
+    (root / "dataset.json").write_text(json.dumps(head))
+    ds = Dataset(root)
+    assert ds.header.grid_cells == 10 and isinstance(ds.header.grid_cells, int)
+    assert ds.grid(ds["s0"]).shape == (10, 10)
+    p = tmp_path / "predictions.jsonl"
+    p.write_text(json.dumps({"id": "s0", "cell": [5.0, 5.0], "pose": {"x": 1100, "y": 2100, "yaw": 0}}) + "\n")
+    assert read_predictions(p)["s0"].cell == (5, 5)
+    for bad in (10.5, -2.0, 0.0):
+        head["grid_cells"] = bad
+        (root / "dataset.json").write_text(json.dumps(head))
+        with pytest.raises(DatasetError, match="grid_cells.*must be a positive integer"):
+            Dataset(root)
+    p.write_text(json.dumps({"id": "s0", "cell": [5.5, 5], "pose": {"x": 1100, "y": 2100, "yaw": 0}}) + "\n")
+    with pytest.raises(InputError, match="must be \\[row, col\\] integers, got \\[5.5, 5\\]"):
+        read_predictions(p)
