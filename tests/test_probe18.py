@@ -270,3 +270,19 @@ def test_whole_numbers_written_with_a_decimal_point_are_read(tmp_path):
     p.write_text(json.dumps({"id": "s0", "cell": [5.5, 5], "pose": {"x": 1100, "y": 2100, "yaw": 0}}) + "\n")
     with pytest.raises(InputError, match="must be \\[row, col\\] integers, got \\[5.5, 5\\]"):
         read_predictions(p)
+
+
+# --- a run folder given where the dataset goes ----------------------------------------------------
+def test_a_run_folder_given_as_the_dataset_is_named_as_one(tmp_path, capsys):
+    import bevclassic as bc
+    from bevclassic.cli import main
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    bc.evaluate(root, tmp_path / "r", plots=False)
+    # `eval r --out r2` (the arguments swapped or mistaken) said only "r/dataset.json: dataset header ... not found"
+    assert main(["eval", str(tmp_path / "r"), "--out", str(tmp_path / "r2")]) == 1
+    err = capsys.readouterr().err
+    assert "is an eval run folder (config.json, predictions.jsonl), not a dataset" in err
+    assert f"its dataset is {root.resolve()}" in err or f"its dataset is {root}" in err
+    assert not (tmp_path / "r2").exists()
