@@ -286,3 +286,22 @@ def test_a_run_folder_given_as_the_dataset_is_named_as_one(tmp_path, capsys):
     assert "is an eval run folder (config.json, predictions.jsonl), not a dataset" in err
     assert f"its dataset is {root.resolve()}" in err or f"its dataset is {root}" in err
     assert not (tmp_path / "r2").exists()
+
+
+# --- predictions of samples the dataset no longer holds --------------------------------------------
+def test_eval_says_when_predictions_name_samples_the_dataset_no_longer_holds(tmp_path):
+    import bevclassic as bc
+    from bevclassic.dataset import read_predictions
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    bc.evaluate(root, tmp_path / "r", plots=False)
+    lines = (root / "samples.jsonl").read_text().splitlines(keepends=True)
+    (root / "samples.jsonl").write_text(lines[0])  # s1 removed from the dataset
+    run = bc.evaluate(root, tmp_path / "r", plots=False)
+    # "0 localized now, 1 resumed" and nothing else: s1's line stayed, scored by nobody (and
+    # metrics.score_files refuses the run's file for it)
+    assert run.metrics["n_samples"] == 1
+    assert any("1 line(s) of predictions.jsonl name samples the dataset no longer holds (first: s1" in n
+               for n in run.notes), run.notes
+    assert set(read_predictions(tmp_path / "r" / "predictions.jsonl")) == {"s0", "s1"}  # kept
