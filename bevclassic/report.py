@@ -167,6 +167,9 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
     from .errors import InputError
 
     folder = Path(folder)
+    if not folder.is_dir():  # "nope/metrics.json: not an eval run folder" of a folder that does not exist
+        raise InputError("no such run folder" if not folder.exists() else "is a file, not an eval run folder",
+                         file=folder)
     if not (folder / "metrics.json").exists() and (folder / "config.json").is_file() \
             and (folder / "predictions.jsonl").is_file():
         # an eval stopped before scoring (Ctrl-C, a kill) was "not an eval run folder"

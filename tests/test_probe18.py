@@ -131,6 +131,11 @@ def test_eval_compare_says_a_stopped_run_is_not_scored_yet(tmp_path, capsys):
     (tmp_path / "x").mkdir()
     assert main(["eval-compare", str(tmp_path / "x")]) == 1
     assert "not an eval run folder" in capsys.readouterr().err
+    # one that does not exist (a typo) was "missing/metrics.json: not an eval run folder: metrics.json not found"
+    assert main(["eval-compare", str(tmp_path / "r"), str(tmp_path / "missing")]) == 1
+    assert f"{tmp_path / 'missing'}: no such run folder" in capsys.readouterr().err
+    assert main(["eval-compare", str(tmp_path / "r" / "report.md")]) == 1
+    assert "report.md: is a file, not an eval run folder" in capsys.readouterr().err
 
 
 # --- report.md says which cells top-1x1 is measured on --------------------------------------------
