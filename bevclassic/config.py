@@ -233,7 +233,12 @@ def from_mapping(cls, data: Mapping | None, *, where: str = "config"):
     for key, value in data.items():
         if key not in known:
             close = difflib.get_close_matches(key, list(known), n=1)
-            hint = f"; did you mean '{close[0]}'?" if close else ""
+            # an option of a nested group (the ecc aligner's correlation options): `corridor_reach_m` is
+            # `correlation.corridor_reach_m` there, which the list of this level's keys did not say
+            nested = [f"{k}.{key}" for k in known if isinstance(hints.get(k), type)
+                      and dataclasses.is_dataclass(hints[k]) and key in fields_of(hints[k])]
+            hint = (f"; did you mean '{close[0]}'?" if close else
+                    f"; did you mean '{nested[0]}'?" if nested else "")
             raise ConfigError(f"{where}: unknown key '{key}'{hint} (valid: {', '.join(sorted(known))})")
         kwargs[key] = _coerce(_merge_onto_default(known[key], value), hints[key], f"{where}.{key}")
         _check_range(kwargs[key], known[key], hints[key], f"{where}.{key}")

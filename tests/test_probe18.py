@@ -310,3 +310,18 @@ def test_eval_says_when_predictions_name_samples_the_dataset_no_longer_holds(tmp
     assert any("1 line(s) of predictions.jsonl name samples the dataset no longer holds (first: s1" in n
                for n in run.notes), run.notes
     assert set(read_predictions(tmp_path / "r" / "predictions.jsonl")) == {"s0", "s1"}  # kept
+
+
+# --- an option of a nested group named where it lives ---------------------------------------------
+def test_an_option_of_the_nested_correlation_group_is_named_where_it_lives(tmp_path):
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    # preset accurate aligns with ecc, which takes the correlation options under `correlation`: the
+    # refusal listed only ecc's own keys
+    with pytest.raises(ConfigError, match=r"aligner\[ecc\]: unknown key 'corridor_reach_m'; did you mean "
+                                          r"'correlation.corridor_reach_m'\?"):
+        Localizer(resolve("accurate", {"aligner.options.corridor_reach_m": 60})[1])
+    loc = Localizer(resolve("accurate", {"aligner.options.correlation.corridor_reach_m": 60})[1])
+    assert loc.aligner.config.correlation.corridor_reach_m == 60
