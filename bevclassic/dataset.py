@@ -150,6 +150,9 @@ class DatasetHeader:
         return d
 
 
+_DEFAULT_HEADER = DatasetHeader().to_dict()
+
+
 @dataclass(frozen=True)
 class HistoryFrame:
     query: str
@@ -639,12 +642,18 @@ class Dataset:
 
     def digest(self, sample: Sample) -> str:
         """A fingerprint of what a prediction of ``sample`` is made from: its samples.jsonl
-        line (not its line number) and the size and modification time of every file it names
-        (and of the map's sidecar). Stats only, no file is read: a run resumes a prediction
+        line (not its line number), dataset.json's grid and classes, and the size and modification
+        time of every file it names (and of the map's sidecar). Stats only, no file is read: a run resumes a prediction
         only while this is unchanged (a dataset rewritten in place keeps its ids)."""
         import hashlib
 
         h = hashlib.sha1(json.dumps(sample.to_dict(), sort_keys=True, separators=(",", ":"), default=str).encode())
+        header = self.header.to_dict()
+        # the grid its cell is cut by and the classes its rasters decode to: grid_cells 10 -> 20 scored the
+        # old cells on the new grid (top-1x1 100 % -> 0 %), 10 -> 5 failed every resume. Hashed only when not
+        # the default header, so that the lines written before keep their digests (no run re-localized)
+        if header != _DEFAULT_HEADER:
+            h.update(json.dumps(header, sort_keys=True, separators=(",", ":")).encode())
         rels = [rel for _, rel in sample_paths(sample)] + [os.path.splitext(sample.map)[0] + ".json"]
         for rel in rels:
             try:

@@ -492,7 +492,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                        and p.extra.get(DIGEST_KEY, digests[k]) != digests[k]}
             if changed:
                 tell(f"{len(changed)} sample(s) changed since their prediction was written (their samples.jsonl "
-                     f"line or a file they name): localizing them again")
+                     f"line, a file they name, or dataset.json's grid or classes): localizing them again")
             if retry or changed:
                 _drop_lines(pred_path, retry | changed)
 

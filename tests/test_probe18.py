@@ -325,3 +325,34 @@ def test_an_option_of_the_nested_correlation_group_is_named_where_it_lives(tmp_p
         Localizer(resolve("accurate", {"aligner.options.corridor_reach_m": 60})[1])
     loc = Localizer(resolve("accurate", {"aligner.options.correlation.corridor_reach_m": 60})[1])
     assert loc.aligner.config.correlation.corridor_reach_m == 60
+
+
+# --- a resumed run whose dataset.json now cuts another grid ----------------------------------------
+def test_a_changed_grid_localizes_again_instead_of_scoring_old_cells_on_it(tmp_path):
+    import bevclassic as bc
+    from bevclassic.dataset import read_predictions
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    first = bc.evaluate(root, tmp_path / "r", plots=False)
+    digests = {k: p.extra["sample_digest"] for k, p in read_predictions(tmp_path / "r" / "predictions.jsonl").items()}
+    assert bc.evaluate(root, tmp_path / "r", plots=False).new == 0  # unchanged: resumed
+    head = json.loads((root / "dataset.json").read_text())
+    for cells in (20, 5):
+        head["grid_cells"] = cells
+        (root / "dataset.json").write_text(json.dumps(head))
+        # 10 -> 20: the old cells scored on the new grid, "0 localized now", top-1x1 100 % -> 0 %; 10 -> 5:
+        # "cell [5, 1] is outside the sample's 5 x 5 grid" on every resume
+        run = bc.evaluate(root, tmp_path / "r", plots=False)
+        assert run.new == 2 and run.skipped == 0
+        preds = read_predictions(tmp_path / "r" / "predictions.jsonl")
+        grid = bc.Dataset(root).grid(bc.Dataset(root)["s0"])
+        assert grid.shape == (cells, cells) and all(0 <= p.cell[0] < cells for p in preds.values())
+    # the default header hashes as before: lines written before this check resume untouched
+    head["grid_cells"] = 10
+    (root / "dataset.json").write_text(json.dumps(head))
+    again = bc.evaluate(root, tmp_path / "r", plots=False)
+    assert again.new == 2
+    assert {k: p.extra["sample_digest"] for k, p in read_predictions(tmp_path / "r" / "predictions.jsonl").items()} \
+        == digests
+    assert again.metrics["splits"]["overall"]["top1x1"] == first.metrics["splits"]["overall"]["top1x1"]
