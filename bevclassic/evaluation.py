@@ -269,6 +269,24 @@ def versions() -> dict[str, str]:
     return out
 
 
+def p2m_tables(config: Mapping) -> dict[str, str]:
+    """``{"p_2m table NAME": short sha1}`` of the p_2m table files a localizer config uses (none for
+    ``calibration: none``). They are refitted between sessions under one name: a run resumed across a
+    refit mixes two calibrations in one ECE, so :func:`evaluate` records them beside the versions."""
+    import hashlib
+
+    from .integrity import CALIBRATION_DIR, family_of
+    from .localizer import LocalizerConfig
+
+    c = LocalizerConfig.from_mapping(config)
+    if c.calibration == "none":
+        return {}
+    fam = family_of(c)
+    paths = ([CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"] if c.calibration == "auto"
+             else [Path(c.calibration)])
+    return {f"p_2m table {p.name}": hashlib.sha1(p.read_bytes()).hexdigest()[:12] for p in paths if p.is_file()}
+
+
 def _is_run_folder(out: Path) -> bool:
     try:
         cfg = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
@@ -323,7 +341,8 @@ def _check_config(out: Path, record: dict) -> list[str]:
             changed = [f"{k} {before.get(k, '-')} -> {record['versions'].get(k, '-')}"
                        for k in sorted(set(before) | set(record["versions"]))
                        if before.get(k) != record["versions"].get(k)]
-            notes.append(f"library versions changed since this run folder was started: {', '.join(changed)} "
+            notes.append(f"library versions or p_2m tables changed since this run folder was started (its earlier "
+                         f"lines were written with the old ones): {', '.join(changed)} "
                          f"(earlier versions kept in {CONFIG_FILE} under earlier_versions)")
             record = dict(record, earlier_versions=list(old.get("earlier_versions") or []) + [before])
         elif old is not None and old.get("earlier_versions"):
@@ -384,7 +403,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     on_result : called with each new prediction as it is written (progress bars).
     on_start : called once with (samples to run now, samples already done).
     on_note : called with one-line remarks worth telling the user (a stale lock taken
-        over, errors being retried, library versions changed since the folder was started).
+        over, errors being retried, library versions or p_2m tables changed since the folder was started).
     scheduler : address of a Dask scheduler (``tcp://host:port``): run the samples there
         (:mod:`bevclassic.dist`, needs the ``dist`` extra) instead of locally.
     allow_outside_paths : accept sample paths outside the dataset folder (absolute, or
@@ -469,7 +488,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         for text in _check_config(out, {"preset": label, "localizer": cfg,
                                         "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
-                                        "bevclassic": __version__, "versions": versions()}):
+                                        "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}):
             tell(text)
         pred_path = out / PREDICTIONS_FILE
         wanted = {s.id for s in samples}

@@ -356,3 +356,35 @@ def test_a_changed_grid_localizes_again_instead_of_scoring_old_cells_on_it(tmp_p
     assert {k: p.extra["sample_digest"] for k, p in read_predictions(tmp_path / "r" / "predictions.jsonl").items()} \
         == digests
     assert again.metrics["splits"]["overall"]["top1x1"] == first.metrics["splits"]["overall"]["top1x1"]
+
+
+# --- a run resumed across a refit of its p_2m table ------------------------------------------------
+def test_a_run_resumed_with_another_p_2m_table_says_so(tmp_path):
+    import shutil
+
+    import bevclassic as bc
+    from bevclassic.integrity import CALIBRATION_DIR
+    from bevclassic.presets import resolve
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    table = tmp_path / "table.json"
+    shutil.copy(CALIBRATION_DIR / "fast.json", table)
+    _, cfg = resolve("fast", {"calibration": str(table)})
+    bc.evaluate(root, tmp_path / "r", cfg, plots=False, limit=1)
+    rec = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert set(k for k in rec["versions"] if k.startswith("p_2m")) == {"p_2m table table.json"}
+    # refitted under the same name (as eval/fit_p2m.py rewrites bevclassic/calibration/fast.json): the
+    # resumed run mixed the two tables' p_2m in one ECE without a word (the config is the same path)
+    doc = json.loads(table.read_text())
+    doc["intercept"] = float(doc["intercept"]) + 1.0
+    table.write_text(json.dumps(doc))
+    run = bc.evaluate(root, tmp_path / "r", cfg, plots=False)
+    assert run.new == 1 and run.skipped == 1
+    assert any("p_2m tables changed since this run folder was started" in n and "p_2m table table.json" in n
+               for n in run.notes), run.notes
+    # unchanged: nothing said
+    assert not bc.evaluate(root, tmp_path / "r", cfg, plots=False).notes
+    _, none = resolve("fast", {"calibration": "none"})
+    bc.evaluate(root, tmp_path / "r0", none, plots=False)
+    assert not any(k.startswith("p_2m") for k in json.loads((tmp_path / "r0" / "config.json").read_text())["versions"])
