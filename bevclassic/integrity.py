@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -570,8 +571,18 @@ def family_of(config) -> str:
     return "lidar" if config.segmenter.name in ("lidar", "fusion") else "fast"
 
 
+def _stamp(path) -> tuple[int, int] | None:
+    """(mtime, size) of a table file, part of the tables' cache key: a table refitted under its name
+    in this process (a notebook re-running eval/fit_p2m.py, then evaluate) was served from the cache."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_mtime_ns, st.st_size)
+
+
 @functools.lru_cache(maxsize=8)
-def _load(path: str) -> P2MModel:
+def _load(path: str, stamp: tuple[int, int] | None = None) -> P2MModel:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"p_2m table not found: {p} (fit it with eval/fit_p2m.py, or set "
@@ -580,12 +591,13 @@ def _load(path: str) -> P2MModel:
 
 
 def load_model(config) -> P2MModel | None:
-    """The table ``config.calibration`` names (None for ``none``); loaded once per path."""
+    """The table ``config.calibration`` names (None for ``none``); loaded once per path and file
+    version (its modification time and size)."""
     name = config.calibration
     if name == "none":
         return None
     path = CALIBRATION_DIR / f"{family_of(config)}.json" if name == "auto" else Path(name)
-    return _load(str(path))
+    return _load(str(path), _stamp(path))
 
 
 def search_scale(window) -> float:
@@ -626,7 +638,7 @@ class AreaCorrection:
 
 
 @functools.lru_cache(maxsize=8)
-def _load_area(path: str) -> AreaCorrection | None:
+def _load_area(path: str, stamp: tuple[int, int] | None = None) -> AreaCorrection | None:
     p = Path(path)
     if not p.is_file():
         return None  # a family without whole-map tuning rows: no correction
@@ -638,7 +650,8 @@ def load_area_correction(config) -> AreaCorrection | None:
     table given by path, which is used as it is)."""
     if config.calibration != "auto":
         return None
-    return _load_area(str(CALIBRATION_DIR / f"{family_of(config)}_area.json"))
+    path = CALIBRATION_DIR / f"{family_of(config)}_area.json"
+    return _load_area(str(path), _stamp(path))
 
 
 def slide_cap(features: dict) -> float:

@@ -388,3 +388,31 @@ def test_a_run_resumed_with_another_p_2m_table_says_so(tmp_path):
     _, none = resolve("fast", {"calibration": "none"})
     bc.evaluate(root, tmp_path / "r0", none, plots=False)
     assert not any(k.startswith("p_2m") for k in json.loads((tmp_path / "r0" / "config.json").read_text())["versions"])
+
+
+# --- a p_2m table refitted in this process is read again --------------------------------------------
+def test_a_p_2m_table_rewritten_in_this_process_is_read_again(tmp_path):
+    import os
+    import shutil
+
+    import bevclassic as bc
+    from bevclassic.integrity import CALIBRATION_DIR
+    from bevclassic.presets import resolve
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    table = tmp_path / "table.json"
+    shutil.copy(CALIBRATION_DIR / "fast.json", table)
+    loc = dict(preset=resolve("fast", {"calibration": str(table)})[1])
+    s = bc.Dataset(root)["s0"]
+    q, m = bc.Dataset(root).load_query(s), bc.Dataset(root).load_map("maps/town.png")
+    before = bc.localize(q, m, **loc).p_2m
+    doc = json.loads(table.read_text())
+    doc["intercept"] = float(doc["intercept"]) - 20.0  # a refit that trusts nothing
+    doc["isotonic"] = None
+    table.write_text(json.dumps(doc))
+    st = os.stat(table)
+    os.utime(table, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))  # a later write, whatever the clock's grain
+    after = bc.localize(q, m, **loc).p_2m
+    # the cached table of the first call answered: the same p_2m after the refit
+    assert after < before / 100, (before, after)
