@@ -272,6 +272,10 @@ class Localizer:
             from .presets import DEFAULT_PRESET, preset
 
             config = preset(DEFAULT_PRESET)
+        if isinstance(config, str):  # "expected a mapping of options, got 'fast'" said what, not how
+            raise ConfigError(f"config must be a LocalizerConfig or a mapping of options, got the string "
+                              f"{config!r:.60}; a preset by name is bc.Localizer(bc.preset({config!r:.40})) (or "
+                              f"bc.presets.resolve for a JSON file or a run folder)")
         self.config = config if isinstance(config, LocalizerConfig) else LocalizerConfig.from_mapping(config)
         c = self.config
         self.segmenter = _create("segmenter", c.segmenter)

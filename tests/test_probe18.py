@@ -416,3 +416,14 @@ def test_a_p_2m_table_rewritten_in_this_process_is_read_again(tmp_path):
     after = bc.localize(q, m, **loc).p_2m
     # the cached table of the first call answered: the same p_2m after the refit
     assert after < before / 100, (before, after)
+
+
+# --- bc.Localizer("fast") says how to name a preset -----------------------------------------------
+def test_a_localizer_given_a_preset_name_says_how_to_pass_one():
+    import bevclassic as bc
+    from bevclassic.errors import ConfigError
+
+    # "localizer: expected a mapping of options, got 'fast'": what, not how
+    with pytest.raises(ConfigError, match=r"a preset by name is bc.Localizer\(bc.preset\('fast'\)\)"):
+        bc.Localizer("fast")
+    assert bc.Localizer(bc.preset("fast")).config.aligner.name == "correlation"
