@@ -152,7 +152,8 @@ class LocalizationResult:
     Attributes
     ----------
     ok : bool
-        A final pose exists and was accepted.
+        A final pose exists and its confidence reached ``min_confidence`` (not the ACCEPT of
+        ``bevclassic localize``, which is ``p_2m >= accept_p_2m``: an ok pose may be a REJECT).
     pose : Pose2D or None
         Final ego pose in the world frame (only when ``ok``).
     reason : str
