@@ -53,6 +53,12 @@ def _num(v, *, file, line, key, positive=False) -> float:
     return float(v)
 
 
+def _whole(v):
+    """A JSON number that is a whole number as an int (``10.0`` is ``10`` in JSON's data model, and
+    writers such as numpy's floats or JavaScript give it so); anything else as it is."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
+
+
 def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 4:
         raise DatasetError(f"must be [x_min, y_min, x_max, y_max], got {v!r}", file=file, line=line, key=key)
@@ -115,6 +121,15 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
                 raise DatasetError("JSON nested too deeply", file=path, line=i) from None
 
 
+def _run_dataset(config_path: Path) -> str | None:
+    """The dataset an eval run folder's config.json names, or None when it cannot be read."""
+    try:
+        rec = json.loads(config_path.read_text(encoding="utf-8-sig"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    return rec.get("dataset") if isinstance(rec, dict) and isinstance(rec.get("dataset"), str) else None
+
+
 # --- data model ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DatasetHeader:
@@ -133,6 +148,9 @@ class DatasetHeader:
         else:
             d["grid_cells"] = self.grid_cells
         return d
+
+
+_DEFAULT_HEADER = DatasetHeader().to_dict()
 
 
 @dataclass(frozen=True)
@@ -408,6 +426,11 @@ class Dataset:
 
     def _read_header(self) -> DatasetHeader:
         path = self.root / "dataset.json"
+        if not path.exists() and (self.root / "config.json").is_file() and (self.root / "predictions.jsonl").exists():
+            # `eval RUN --out ...` (the run folder where its dataset goes) said only "dataset header not found"
+            run = _run_dataset(self.root / "config.json")
+            raise DatasetError("not found: this folder is an eval run folder (config.json, predictions.jsonl), not "
+                               "a dataset" + (f"; its dataset is {run}" if run else ""), file=path)
         d = load_json(path, what="dataset header (every dataset needs one)", error=DatasetError)
         if not isinstance(d, Mapping):
             raise DatasetError("must be a JSON object", file=path)
@@ -426,7 +449,7 @@ class Dataset:
             raise DatasetError("missing required key (or cell_m, cells of a fixed edge in metres): the search "
                                "window is cut into grid_cells x grid_cells cells (the paper: 10)", file=path,
                                key="grid_cells")
-        cells = d.get("grid_cells", 10)
+        cells = _whole(d.get("grid_cells", 10))
         if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
             raise DatasetError(f"must be a positive integer, got {cells!r}", file=path, key="grid_cells")
         cell_m = d.get("cell_m")
@@ -619,12 +642,18 @@ class Dataset:
 
     def digest(self, sample: Sample) -> str:
         """A fingerprint of what a prediction of ``sample`` is made from: its samples.jsonl
-        line (not its line number) and the size and modification time of every file it names
-        (and of the map's sidecar). Stats only, no file is read: a run resumes a prediction
+        line (not its line number), dataset.json's grid and classes, and the size and modification
+        time of every file it names (and of the map's sidecar). Stats only, no file is read: a run resumes a prediction
         only while this is unchanged (a dataset rewritten in place keeps its ids)."""
         import hashlib
 
         h = hashlib.sha1(json.dumps(sample.to_dict(), sort_keys=True, separators=(",", ":"), default=str).encode())
+        header = self.header.to_dict()
+        # the grid its cell is cut by and the classes its rasters decode to: grid_cells 10 -> 20 scored the
+        # old cells on the new grid (top-1x1 100 % -> 0 %), 10 -> 5 failed every resume. Hashed only when not
+        # the default header, so that the lines written before keep their digests (no run re-localized)
+        if header != _DEFAULT_HEADER:
+            h.update(json.dumps(header, sort_keys=True, separators=(",", ":")).encode())
         rels = [rel for _, rel in sample_paths(sample)] + [os.path.splitext(sample.map)[0] + ".json"]
         for rel in rels:
             try:
@@ -871,17 +900,28 @@ class DatasetWriter:
     Examples
     --------
     >>> w = DatasetWriter(out, classes=CLASSES, grid_cells=10)      # doctest: +SKIP
-    >>> w.add_map("town", map_raster)                               # doctest: +SKIP
-    >>> w.add_sample(Sample(...), query=bev)                        # doctest: +SKIP
+    >>> rel = w.add_map("town", map_raster)                         # doctest: +SKIP
+    >>> q, valid = w.write_query("s0", bev)                         # doctest: +SKIP
+    >>> w.add_sample(Sample("s0", rel, pose=pose, query=q, query_valid=valid))  # doctest: +SKIP
     >>> w.close()                                                   # doctest: +SKIP
+
+    ``cell_m`` (metres) writes the format's cells of a fixed edge in place of ``grid_cells``
+    (windows of any size, a whole city map).
     """
 
     def __init__(self, root: str | Path, *, classes: Sequence[str] = CLASSES, grid_cells: int = 10,
-                 overwrite: bool = False, allow_outside_paths: bool = False):
+                 cell_m: float | None = None, overwrite: bool = False, allow_outside_paths: bool = False):
         from ._io import FolderLock
 
         self.root = Path(root)
-        self.header = DatasetHeader(tuple(classes), int(grid_cells))
+        # as the reader checks them: grid_cells=0 wrote a dataset.json that Dataset refuses, 2.7 was cut to 2
+        if isinstance(grid_cells, bool) or not isinstance(grid_cells, (int, np.integer)) or grid_cells < 1:
+            raise ValueError(f"grid_cells must be a positive integer, got {grid_cells!r}")
+        if cell_m is not None and (isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.number))
+                                   or not math.isfinite(cell_m) or cell_m <= 0):
+            raise ValueError(f"cell_m must be a positive number of metres, got {cell_m!r}")
+        self.header = DatasetHeader(tuple(classes), int(grid_cells),
+                                    cell_m=None if cell_m is None else float(cell_m))
         # before the lock file is made (never in someone's folder), and a running build named (read-only)
         self.check_target(self.root, overwrite=overwrite)
         self.root.mkdir(parents=True, exist_ok=True)
@@ -1072,6 +1112,7 @@ class Prediction:
             raise InputError("missing or non-string id", key="id", **where)
         cell = d.get("cell")
         if cell is not None:
+            cell = [_whole(v) for v in cell] if isinstance(cell, list) else cell
             if (not isinstance(cell, list) or len(cell) != 2
                     or not all(isinstance(v, int) and not isinstance(v, bool) for v in cell)):
                 raise InputError(f"must be [row, col] integers, got {cell!r}", key="cell", **where)

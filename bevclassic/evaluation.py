@@ -89,7 +89,7 @@ MAX_CELL_SCORES = 400
 TOP_CELLS = 25
 
 
-def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Prediction:
+def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float, calibrated: bool = True) -> Prediction:
     """A :class:`~bevclassic.localizer.LocalizationResult` -> one predictions.jsonl line.
 
     Besides the format's keys the line carries (ignored by other readers): ``reason``
@@ -99,7 +99,9 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Pre
     where not evaluated) for the score heat maps. On grids of more than ``MAX_CELL_SCORES``
     cells (a whole city) the line carries ``top_cells`` instead: ``[row, col, score]`` of the
     ``TOP_CELLS`` best cells, best first. :func:`evaluate` adds ``segmenter`` when the
-    configured segmenter picks one per sample (``auto``).
+    configured segmenter picks one per sample (``auto``). Without ``calibrated`` (a localizer
+    with ``calibration: none``) the line carries no ``p_2m``: the format's "absent, not zero", so
+    no integrity metric is computed from a probability nobody estimated.
     """
     extra: dict = {}
     if not result.ok:
@@ -128,12 +130,14 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float) -> Pre
         pose = None
     return Prediction(sample_id, result.cell, pose,
                       score=_round(result.score) or 0.0, ok=bool(result.ok), time_s=_round(time_s) or 0.0,
-                      extra=extra, p_2m=_round(result.p_2m, 4) or 0.0, hypotheses=tuple(result.hypotheses))
+                      extra=extra, p_2m=(_round(result.p_2m, 4) or 0.0) if calibrated else None,
+                      hypotheses=tuple(result.hypotheses))
 
 
-def _failed_prediction(sample_id: str, reason: str, *, time_s: float, cpu_s: float) -> Prediction:
+def _failed_prediction(sample_id: str, reason: str, *, time_s: float, cpu_s: float,
+                       calibrated: bool = True) -> Prediction:
     return Prediction(sample_id, None, None, score=0.0, ok=False, time_s=round(time_s, 5),
-                      extra={"reason": reason, "cpu_s": round(cpu_s, 5)}, p_2m=0.0)
+                      extra={"reason": reason, "cpu_s": round(cpu_s, 5)}, p_2m=0.0 if calibrated else None)
 
 
 def order_by_window(dataset: Dataset, samples: Sequence[Sample]) -> list[Sample]:
@@ -217,11 +221,13 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
     ds: Dataset = state["dataset"]
     loc = state["localizer"]
     t0, c0 = time.perf_counter(), time.process_time()
+    # calibration "none": p_2m stays 0 in the result, which the lines wrote as a probability (ECE 0.8)
+    calibrated = loc.config.calibration != "none"
     try:
         sample = ds[sample_id]
         result = loc.localize_sample(ds, sample)
         pred = to_prediction(sample_id, result, time_s=time.perf_counter() - t0,
-                             cpu_s=time.process_time() - c0)
+                             cpu_s=time.process_time() - c0, calibrated=calibrated)
         chosen = getattr(loc.segmenter, "chosen", None)
         if callable(chosen):  # a segmenter that picks one per sample (``auto``) says which
             pred.extra["segmenter"] = chosen(sample)
@@ -230,7 +236,8 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
         return _failed_prediction(sample_id, f"{ERROR_PREFIX}{type(exc).__name__}: {exc}{where}",
-                                  time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+                                  time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0,
+                                  calibrated=calibrated)
 
 
 def is_error(pred: Prediction) -> bool:
@@ -260,6 +267,24 @@ def versions() -> dict[str, str]:
         except PackageNotFoundError:
             pass
     return out
+
+
+def p2m_tables(config: Mapping) -> dict[str, str]:
+    """``{"p_2m table NAME": short sha1}`` of the p_2m table files a localizer config uses (none for
+    ``calibration: none``). They are refitted between sessions under one name: a run resumed across a
+    refit mixes two calibrations in one ECE, so :func:`evaluate` records them beside the versions."""
+    import hashlib
+
+    from .integrity import CALIBRATION_DIR, family_of
+    from .localizer import LocalizerConfig
+
+    c = LocalizerConfig.from_mapping(config)
+    if c.calibration == "none":
+        return {}
+    fam = family_of(c)
+    paths = ([CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"] if c.calibration == "auto"
+             else [Path(c.calibration)])
+    return {f"p_2m table {p.name}": hashlib.sha1(p.read_bytes()).hexdigest()[:12] for p in paths if p.is_file()}
 
 
 def _is_run_folder(out: Path) -> bool:
@@ -316,7 +341,8 @@ def _check_config(out: Path, record: dict) -> list[str]:
             changed = [f"{k} {before.get(k, '-')} -> {record['versions'].get(k, '-')}"
                        for k in sorted(set(before) | set(record["versions"]))
                        if before.get(k) != record["versions"].get(k)]
-            notes.append(f"library versions changed since this run folder was started: {', '.join(changed)} "
+            notes.append(f"library versions or p_2m tables changed since this run folder was started (its earlier "
+                         f"lines were written with the old ones): {', '.join(changed)} "
                          f"(earlier versions kept in {CONFIG_FILE} under earlier_versions)")
             record = dict(record, earlier_versions=list(old.get("earlier_versions") or []) + [before])
         elif old is not None and old.get("earlier_versions"):
@@ -377,7 +403,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     on_result : called with each new prediction as it is written (progress bars).
     on_start : called once with (samples to run now, samples already done).
     on_note : called with one-line remarks worth telling the user (a stale lock taken
-        over, errors being retried, library versions changed since the folder was started).
+        over, errors being retried, library versions or p_2m tables changed since the folder was started).
     scheduler : address of a Dask scheduler (``tcp://host:port``): run the samples there
         (:mod:`bevclassic.dist`, needs the ``dist`` extra) instead of locally.
     allow_outside_paths : accept sample paths outside the dataset folder (absolute, or
@@ -462,7 +488,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         for text in _check_config(out, {"preset": label, "localizer": cfg,
                                         "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
-                                        "bevclassic": __version__, "versions": versions()}):
+                                        "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}):
             tell(text)
         pred_path = out / PREDICTIONS_FILE
         wanted = {s.id for s in samples}
@@ -470,6 +496,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         retry: set[str] = set()
         if pred_path.exists():
             earlier = read_predictions(pred_path, repair_torn_tail=True)
+            known = {s.id for s in ds.samples}
+            gone = [p for k, p in earlier.items() if k not in known]
+            if gone:  # a dataset shrunk since: scored by nobody, and metrics.score_files refuses such a file
+                first = min(gone, key=lambda p: p.source[1] if p.source else 0)
+                tell(f"{len(gone)} line(s) of {PREDICTIONS_FILE} name samples the dataset no longer holds (first: "
+                     f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
             retry = {k for k, p in earlier.items() if k in wanted and is_error(p)}
             if retry:
                 tell(f"re-trying {len(retry)} sample(s) whose earlier run ended in an error")
@@ -479,7 +511,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                        and p.extra.get(DIGEST_KEY, digests[k]) != digests[k]}
             if changed:
                 tell(f"{len(changed)} sample(s) changed since their prediction was written (their samples.jsonl "
-                     f"line or a file they name): localizing them again")
+                     f"line, a file they name, or dataset.json's grid or classes): localizing them again")
             if retry or changed:
                 _drop_lines(pred_path, retry | changed)
 
@@ -701,6 +733,9 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
     metrics, per_sample = M.score(ds, preds, ids=ids)
     metrics["preset"] = label
     metrics["frames"] = config.get("frames", 1)
+    # what top-1x1 / top-3x3 are measured on (the report sets them beside the paper's 50 m cells)
+    metrics["grid"] = ({"cell_m": ds.header.cell_m} if ds.header.cell_m is not None
+                       else {"grid_cells": ds.header.grid_cells})
     used: dict[int, int] = {}  # frames each sample was localized with (its history may be shorter)
     for i in ids:
         n = preds[i].extra.get("frames") if i in preds else None

@@ -152,7 +152,8 @@ class LocalizationResult:
     Attributes
     ----------
     ok : bool
-        A final pose exists and was accepted.
+        A final pose exists and its confidence reached ``min_confidence`` (not the ACCEPT of
+        ``bevclassic localize``, which is ``p_2m >= accept_p_2m``: an ok pose may be a REJECT).
     pose : Pose2D or None
         Final ego pose in the world frame (only when ``ok``).
     reason : str
@@ -272,6 +273,10 @@ class Localizer:
             from .presets import DEFAULT_PRESET, preset
 
             config = preset(DEFAULT_PRESET)
+        if isinstance(config, str):  # "expected a mapping of options, got 'fast'" said what, not how
+            raise ConfigError(f"config must be a LocalizerConfig or a mapping of options, got the string "
+                              f"{config!r:.60}; a preset by name is bc.Localizer(bc.preset({config!r:.40})) (or "
+                              f"bc.presets.resolve for a JSON file or a run folder)")
         self.config = config if isinstance(config, LocalizerConfig) else LocalizerConfig.from_mapping(config)
         c = self.config
         self.segmenter = _create("segmenter", c.segmenter)

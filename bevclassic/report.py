@@ -55,8 +55,15 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
              "- resolved config: `config.json`; every sample: `predictions.jsonl`; numbers: `metrics.json`",
              "- paper = BEVMapMatch on nuScenes val (learned BEV + learned retrieval); "
              "ours is this run's dataset, so the comparison is indicative only.", ""]
-    lines += ["## Coarse localization (grid cells)", "",
-              "| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
+    lines += ["## Coarse localization (grid cells)", ""]
+    grid = metrics.get("grid") or {}
+    if grid.get("cell_m") is not None:
+        lines += [f"Cells of {grid['cell_m']:g} m (dataset.json cell_m); the paper's are 50 m (10 x 10 on a 500 m "
+                  "window).", ""]
+    elif grid.get("grid_cells") is not None:
+        lines += [f"Each window cut into {grid['grid_cells']} x {grid['grid_cells']} cells (dataset.json grid_cells); "
+                  "the paper's: 10 x 10 cells of 50 m on a 500 m window.", ""]
+    lines += ["| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
               f"| top-1x1 | {pct(o['top1x1'])} | {PAPER['top1x1']} | {PAPER['top1x1_gt']} |",
               f"| top-3x3 | {pct(o['top3x3'])} | {PAPER['top3x3']} | {PAPER['top3x3_gt']} |", ""]
     lines += ["## Position recall", "",
@@ -160,6 +167,15 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
     from .errors import InputError
 
     folder = Path(folder)
+    if not folder.is_dir():  # "nope/metrics.json: not an eval run folder" of a folder that does not exist
+        raise InputError("no such run folder" if not folder.exists() else "is a file, not an eval run folder",
+                         file=folder)
+    if not (folder / "metrics.json").exists() and (folder / "config.json").is_file() \
+            and (folder / "predictions.jsonl").is_file():
+        # an eval stopped before scoring (Ctrl-C, a kill) was "not an eval run folder"
+        raise InputError("not scored yet: the eval that wrote this run folder stopped before it wrote metrics.json "
+                         "(interrupted?); run the same eval command again to finish it (it resumes)",
+                         file=folder / "metrics.json")
     out = []
     for name in ("metrics.json", "config.json"):
         p = folder / name
