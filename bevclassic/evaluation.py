@@ -743,6 +743,13 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             used[n] = used.get(n, 0) + 1
     metrics["frames_used"] = {str(k): used[k] for k in sorted(used)}
     metrics["timing"] = _timing(preds, ids)
+    if metrics["splits"]["overall"].get("integrity"):
+        from .integrity import uncalibrated_reason
+        from .localizer import LocalizerConfig
+
+        why = uncalibrated_reason(LocalizerConfig.from_mapping(config))
+        if why:  # the paper's ORB / SIFT baselines: the table's features are the correlation aligner's
+            metrics["p_2m_uncalibrated"] = why
     if wall_s is not None and new:
         metrics["timing"]["last_call"] = {"samples": new, "wall_s": wall_s, "workers": workers,
                                           "samples_per_s": new / wall_s if wall_s > 0 else None}

@@ -32,10 +32,11 @@ fitted table is JSON under ``bevclassic/calibration/`` (``<family>.json``, writt
 ``eval/fit_p2m.py``, which records the command, commit and seeds), loaded lazily:
 family ``fast`` for query rasters, ``lidar`` for the lidar and fusion segmenters.
 ``LocalizerConfig.calibration`` picks ``auto`` (by family), ``none`` (p_2m stays 0,
-no hypotheses) or the path of a table. Aligners other than ``correlation`` lack the
-fine-stage features; they get the family's table with those features at their
-neutral value (:data:`MISSING`), which the table was not fitted on: treat their
-p_2m as uncalibrated.
+no hypotheses) or the path of a table. The feature-matching aligners (ORB, SIFT, AKAZE)
+lack the fine-stage features (``ecc`` carries its correlation seed's); they get the
+family's table with those features at their neutral value (:data:`MISSING`), which the
+table was not fitted on: their p_2m is uncalibrated, and an eval run says so
+(:func:`uncalibrated_reason`).
 
 The tables are fitted on queries searched in the paper's 500 m windows. A search over a
 whole map of many km2 meets look-alikes the window never holds, some of them outside what
@@ -64,7 +65,7 @@ from .errors import ConfigError
 from .geometry import Pose2D, wrap_angle
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
-           "family_of", "load_model", "fit_model", "best_pose", "CALIBRATION_DIR", "AreaCorrection",
+           "uncalibrated_reason", "family_of", "load_model", "fit_model", "best_pose", "CALIBRATION_DIR", "AreaCorrection",
            "load_area_correction", "search_scale", "WINDOW_KM2"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "calibration"
@@ -569,6 +570,18 @@ def family_of(config) -> str:
     """Which fitted table a localizer configuration uses: ``lidar`` for the lidar and fusion
     segmenters, ``fast`` for everything else (query rasters)."""
     return "lidar" if config.segmenter.name in ("lidar", "fusion") else "fast"
+
+
+def uncalibrated_reason(config) -> str | None:
+    """Why the p_2m a localizer configuration writes is not calibrated, or None when it is (as far
+    as the table can tell): the committed tables are fitted on the correlation aligner's evidence,
+    so another aligner's p_2m comes from its coarse and query features alone (:data:`MISSING`)."""
+    # ecc refines a correlation seed and carries its evidence (the seed's level states)
+    if config.calibration != "auto" or config.aligner.name in ("correlation", "ecc"):
+        return None
+    return (f"the {family_of(config)} p_2m table was fitted on the correlation aligner's evidence; aligner "
+            f"'{config.aligner.name}' lacks its fine-stage features, so this p_2m is not calibrated and the "
+            f"integrity metrics describe an uncalibrated score")
 
 
 def _stamp(path) -> tuple[int, int] | None:

@@ -124,7 +124,9 @@ def _integrity_lines(metrics: Mapping, pictures: Sequence[str] = ()) -> list[str
     ts = [f"{t:g}" for t in P_THRESHOLDS]
     head = ("| split | n with p_2m | ECE | Brier | "
             + " | ".join(f"coverage / precision at p >= {t}" for t in ts) + " | sure and wrong |")
-    lines = ["## Integrity (calibrated p_2m)", "",
+    why = metrics.get("p_2m_uncalibrated")
+    lines = ["## Integrity (p_2m not calibrated for this aligner)" if why else "## Integrity (calibrated p_2m)", "",
+             *([f"**Not calibrated:** {why}.", ""] if why else []),
              "p_2m is the localizer's probability that its pose is within 2 m of the truth. ECE: "
              "expected calibration error over 10 bins (0 = perfectly calibrated); coverage: fraction "
              "of all samples with p_2m >= t; precision: fraction of those within 2 m; sure and "

@@ -332,3 +332,22 @@ def test_malformed_area_correction_is_a_config_error(tmp_path):
             integrity._load_area(str(bad))
     integrity._load_area.cache_clear()
     assert integrity._load_area(str(tmp_path / "missing.json")) is None
+
+
+def test_eval_says_when_its_p_2m_is_not_calibrated(tmp_path):
+    """The committed tables are fitted on the correlation aligner's evidence: a run of the paper's
+    ORB baseline writes p_2m from the coarse and query features alone, so metrics.json and report.md
+    say its integrity metrics describe an uncalibrated score; a `fast` run says nothing of the kind."""
+    from bevclassic.evaluation import evaluate
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=7, samples=3, level="noisy", town_size_m=500.0)
+    for preset, flagged in (("paper-orb", True), ("fast", False)):
+        out = tmp_path / preset
+        evaluate(tmp_path / "d", out, resolve(preset)[1], label=preset, plots=False)
+        metrics = json.loads((out / "metrics.json").read_text())
+        report = (out / "report.md").read_text()
+        assert metrics["splits"]["overall"]["integrity"]
+        assert ("p_2m_uncalibrated" in metrics) is flagged, preset
+        assert ("not calibrated for this aligner" in report) is flagged and ("aligner 'orb'" in report) is flagged
