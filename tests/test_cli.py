@@ -113,6 +113,8 @@ def test_eval_json_is_the_only_stdout_and_versions_are_recorded(dataset, tmp_pat
     doc = json.loads(cap.out)  # nothing but the JSON on stdout
     assert doc["new"] == 8 and doc["resumed"] == 0 and doc["retried"] == 0
     assert doc["results"]["samples"] == "8" and doc["results"]["top-1x1"] == "50.0%"  # 4 of 8 planted right
+    assert doc["metrics"]["splits"]["overall"]["top1x1"] == 0.5  # and as a number, as in metrics.json
+    assert doc["metrics"] == json.loads((out / "metrics.json").read_text())
     assert doc["segmenters"] == {"query": 8}
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["versions"]["numpy"] == numpy.__version__

@@ -26,7 +26,8 @@ def add_arguments(p):
     add_allow_outside(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--json", action="store_true",
-                   help="print the results as one JSON object on stdout (nothing else goes to stdout)")
+                   help="print the results as one JSON object on stdout (nothing else goes to stdout): the "
+                        "table as printed under results, metrics.json's numbers under metrics")
     add_verbosity(p, quiet="no progress bar, only the results and remarks that matter (a stale lock taken "
                         "over, errors re-tried)",
                   verbose="also one line per sample as it finishes (stderr)")
@@ -126,7 +127,9 @@ def run(args) -> int:
         print(json.dumps({"preset": label, "run_folder": str(result.out), "new": result.new,
                           "resumed": result.skipped, "retried": result.retried,
                           "segmenters": result.segmenters, "report": str(result.out / "report.md"),
-                          "results": dict(rows)}, indent=2))
+                          "results": dict(rows),
+                          # the numbers themselves (results holds them as the table prints them)
+                          "metrics": result.metrics}, indent=2))
         say(head)
         say(seg)
         return _status(result)
