@@ -575,3 +575,69 @@ def test_corridor_options_are_checked():
                        ("corridor_min_score", 2.0)):
         with pytest.raises(ValueError, match=key):
             CorrelationAligner.Config(**{key: value})
+
+
+def _refine_shared_full_canvas(window, classes, weights, level, region, yaw_deg, xys, step, prev_step, radius, cfg):
+    """The finer levels' search as it was before windows were cut out of the canvas (c04ff75): each
+    hypothesis' window masked out of the whole canvas. The reference the sliced search must equal."""
+    from bevclassic.alignment import correlation as C
+    from bevclassic.alignment._search import rotate_masks
+    from bevclassic.retrieval._common import parabola, peak_offset
+
+    n = int(C._half_sweep(prev_step, step))
+    pts = np.asarray(xys, float).reshape(-1, 2)
+    spec, frame = C._search_canvas(window, classes, weights, level, (pts[:, 0].min() - radius, pts[:, 1].min() - radius,
+                                                                    pts[:, 0].max() + radius, pts[:, 1].max() + radius),
+                                   grouped=True)
+    var = spec.variance(rotate_masks(level.valid, level.qframe, np.radians([yaw_deg]), level.canvas)[0])
+    oh, ow = spec.out_shape
+    rr, cc = np.meshgrid(np.arange(oh), np.arange(ow), indexing="ij")
+    pos = C._ego_world(frame, level, rr, cc)
+    outside = ~region.contains(pos)
+    out, cache = [], {}
+    for xy in pts:
+        center = yaw_deg
+        bad = outside | (np.hypot(pos[..., 0] - xy[0], pos[..., 1] - xy[1]) > radius + 1e-6)
+        for _attempt in range(2):
+            yaws = np.round(center + step * np.arange(-n, n + 1), 6)
+            todo = np.array([y for y in yaws if y not in cache])
+            if len(todo):  # batched as the search batches them (the FFTs' rounding depends on it)
+                for y, surface in zip(todo, C._surfaces(level, np.radians(todo), spec, cfg.batch, None, var)):
+                    cache[float(y)] = surface
+            vol = np.where(bad[None], -np.inf, np.stack([cache[float(y)] for y in yaws]))
+            k, r, c = np.unravel_index(int(np.argmax(vol)), vol.shape)
+            if 0 < k < len(yaws) - 1:
+                break
+            center = float(yaws[k])
+        per_yaw = vol.reshape(len(yaws), -1).max(axis=1)
+        dk = parabola(per_yaw[k - 1], per_yaw[k], per_yaw[k + 1]) if 0 < k < len(yaws) - 1 else 0.0
+        surf = np.where(np.isfinite(vol[k]), vol[k], np.nanmin(np.where(np.isfinite(vol[k]), vol[k], np.inf)))
+        dr, dc = peak_offset(surf, int(r), int(c))
+        out.append((float(yaws[k] + dk * step), C._ego_world(frame, level, int(r) + dr, int(c) + dc), float(vol[k, r, c])))
+    return out
+
+
+def test_finer_level_windows_cut_from_the_canvas_equal_the_whole_canvas_masked(scene):
+    """The finer levels search each hypothesis' window on its slice of the shared canvas (plus a pixel for
+    the sub-pixel fit); the peak, its sub-pixel fit and its score equal the whole canvas masked to that
+    window, for windows on the known pose, slid along the road, off the road, and at the search region's
+    edge (where the region clips the window), at both finer levels and a tiny radius."""
+    from bevclassic.alignment import correlation as C
+
+    pose, query, window, grid = scene
+    cfg = C.CorrelationAligner.Config()
+    cand = Candidate(grid.cell_of(pose.xy), 1.0, pose=pose)
+    classes, weights, levels = C._prepare_levels(query, window, cfg)
+    region = C.search_region(window, grid, cand)
+    x0, y0, x1, y1 = region.block
+    u = np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
+    pts = [pose.xy, pose.xy + 12.0 * u, pose.xy + np.array([-u[1], u[0]]) * 9.0, np.array([x0 + 1.0, y1 - 1.0])]
+    yaw = math.degrees(pose.yaw)
+    for li, radius in ((1, 8.0), (2, 8.0), (2, 0.3)):
+        steps = cfg.heading_steps_deg
+        got = C._refine_shared(window, classes, weights, levels[li], region, yaw, pts, steps[li], steps[li - 1],
+                               radius, cfg, "shared")
+        want = _refine_shared_full_canvas(window, classes, weights, levels[li], region, yaw, pts, steps[li],
+                                          steps[li - 1], radius, cfg)
+        for (gy, gxy, gs), (wy, wxy, ws) in zip(got, want):
+            assert gy == wy and gs == ws and np.array_equal(np.asarray(gxy), np.asarray(wxy)), (li, radius)
