@@ -218,6 +218,23 @@ def test_localize_prints_accept_or_reject_at_the_preset_threshold(tmp_path, caps
         assert isinstance(b["hypotheses"], list) and (out / "composite.png").is_file()
 
 
+def test_localize_without_a_p_2m_says_so(tmp_path, capsys):
+    """calibration none estimates no p_2m: localize prints UNRATED, not "REJECT p_2m 0.000" (a confident
+    rejection); an aligner the tables were not fitted for (ORB) gets its ACCEPT/REJECT with a note."""
+    from bevclassic.cli import main
+    from test_pipeline import make_planted_dataset
+
+    ds = tmp_path / "ds"
+    make_planted_dataset(ds, n=2, seed=11)
+    planted = ["--set", "retriever.name=test-planted", "--set", "aligner.name=test-planted"]
+    assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "a"), *planted,
+                 "--set", "calibration=none", "-q"]) == 0
+    assert capsys.readouterr().out.strip() == "s000: UNRATED no p_2m (calibration none)"
+    assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "b"), *planted]) == 0
+    printed = capsys.readouterr().out
+    assert ("ACCEPT" in printed or "REJECT" in printed) and "aligner 'test-planted'" in printed
+
+
 # -- far look-alikes and the latest frame ---------------------------------------------------
 @pytest.fixture(scope="module")
 def twin_junction(junction):

@@ -43,12 +43,20 @@ def run(args) -> int:
         return 1
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
-    decision = "ACCEPT" if b["accept"] else "REJECT"
+    # calibration none estimates no p_2m: "REJECT p_2m 0.000" would read as a confident rejection
+    unrated = loc.config.calibration == "none"
+    decision = "UNRATED" if unrated else ("ACCEPT" if b["accept"] else "REJECT")
+    p_text = "no p_2m (calibration none)" if unrated else f"p_2m {b['p_2m']:.3f}"
     if args.quiet:  # one line a script can grep
-        print(f"{args.sample_id}: {decision} p_2m {b['p_2m']:.3f}")
+        print(f"{args.sample_id}: {decision} {p_text}")
         return 0
     print(f"{args.sample_id}: {verdict}")
-    print(f"  {decision}    p_2m {b['p_2m']:.3f} (threshold accept_p_2m {b['accept_p_2m']:.2f})")
+    print(f"  {decision}    {p_text}" + ("" if unrated else f" (threshold accept_p_2m {b['accept_p_2m']:.2f})"))
+    from ..integrity import uncalibrated_reason
+
+    why = uncalibrated_reason(loc.config)
+    if why:
+        print(f"  note      {why}")
     if b["pose"]:
         p = b["pose"]
         print(f"  pose      x={p['x']:.2f} y={p['y']:.2f} yaw={p['yaw']:.4f} rad "
