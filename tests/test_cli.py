@@ -148,3 +148,13 @@ def test_synth_quiet_and_verbose(tmp_path, capsys):
     assert cap.err == "" and "wrote 1 samples" in cap.out
     assert main(base + ["--out", str(tmp_path / "v"), "--verbose"]) == 0
     assert "town:" in capsys.readouterr().err
+
+
+def test_eval_json_is_one_object_on_stdout_on_errors_too(tmp_path, capsys):
+    """With --json a failing eval still prints one JSON object on stdout (the error and the exit code),
+    for a usage error (exit 2) and for a dataset that is not there (exit 1); the message stays on stderr."""
+    for argv, code in ((["--workers", "0"], 2), ([], 1)):
+        rc = main(["eval", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--json", *argv])
+        cap = capsys.readouterr()
+        doc = json.loads(cap.out)
+        assert rc == code and doc["exit_code"] == code and doc["error"] and doc["error"] in cap.err

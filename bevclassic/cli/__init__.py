@@ -121,6 +121,17 @@ def _with_flag_hint(e: BevError, args) -> str:
     return msg.replace(RAISE_LIMIT_HINT, f"{RAISE_LIMIT_HINT} or --max-raster-mb MiB")
 
 
+def failed(args, message: str, code: int) -> int:
+    """Say a command's failure on stderr and, for ``--json``, as the one JSON object on stdout
+    (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way)."""
+    print(f"bevclassic {args.command}: error: {message}", file=sys.stderr)
+    if getattr(args, "json", False):
+        import json
+
+        print(json.dumps({"error": message, "exit_code": code}))
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
@@ -142,16 +153,13 @@ def main(argv: list[str] | None = None) -> int:
         _silence_stdout()
         return 1
     except BevError as e:
-        print(f"bevclassic {args.command}: error: {_with_flag_hint(e, args)}", file=sys.stderr)
-        return 1
+        return failed(args, _with_flag_hint(e, args), 1)
     except OSError as e:  # a file the command cannot read or write, named without a traceback
         where = f": {e.filename}" if e.filename else ""
-        print(f"bevclassic {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
-        return 1
+        return failed(args, f"{e.strerror or e}{where}", 1)
     except MemoryError as e:  # numpy's "Unable to allocate 11.9 GiB ...": one line, not a traceback
-        print(f"bevclassic {args.command}: error: out of memory ({e or 'MemoryError'}); a smaller input or "
-              f"option is needed (finished files are kept)", file=sys.stderr)
-        return 1
+        return failed(args, f"out of memory ({e or 'MemoryError'}); a smaller input or option is needed "
+                            f"(finished files are kept)", 1)
     except KeyboardInterrupt:
         print(f"bevclassic {args.command}: interrupted", file=sys.stderr)
         return 130

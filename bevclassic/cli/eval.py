@@ -27,7 +27,8 @@ def add_arguments(p):
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--json", action="store_true",
                    help="print the results as one JSON object on stdout (nothing else goes to stdout): the "
-                        "table as printed under results, metrics.json's numbers under metrics")
+                        "table as printed under results, metrics.json's numbers under metrics; on a failure "
+                        "{\"error\": ..., \"exit_code\": ...}")
     add_verbosity(p, quiet="no progress bar, only the results and remarks that matter (a stale lock taken "
                         "over, errors re-tried)",
                   verbose="also one line per sample as it finishes (stderr)")
@@ -50,6 +51,7 @@ def segmenter_line(name: str, used: dict[str, int]) -> str:
 
 
 def run(args) -> int:
+    from . import failed
     from .._io import check_out_dir
     from ..config import parse_overrides
     from ..errors import ConfigError, InputError
@@ -58,11 +60,9 @@ def run(args) -> int:
 
     check_out_dir(args.out)
     if args.workers < 1:
-        print("bevclassic eval: error: --workers must be >= 1", file=sys.stderr)
-        return 2
+        return failed(args, "--workers must be >= 1", 2)
     if args.limit is not None and args.limit < 1:  # 0 wrote a report of dashes and said nothing
-        print("bevclassic eval: error: --limit must be >= 1 (leave it out for every sample)", file=sys.stderr)
-        return 2
+        return failed(args, "--limit must be >= 1 (leave it out for every sample)", 2)
     try:
         if args.scheduler is not None:
             from ..dist import check_scheduler_address
@@ -70,8 +70,7 @@ def run(args) -> int:
             check_scheduler_address(args.scheduler)
         label, config = resolve(args.preset, parse_overrides(args.overrides))
     except ConfigError as e:
-        print(f"bevclassic eval: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
 
     def say(text: str) -> None:
         if not args.quiet:
@@ -102,15 +101,13 @@ def run(args) -> int:
 
         Localizer(config)  # a bad stage name or option is a usage error (exit 2)
     except ConfigError as e:
-        print(f"bevclassic eval: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     try:  # a bad limit in the environment is a usage error (exit 2), said before any work
         from ..evaluation import check_limits
 
         check_limits()
     except InputError as e:
-        print(f"bevclassic eval: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     try:
         result = evaluate(args.dataset, args.out, config, label=label, workers=args.workers,
                           limit=args.limit, plots=not args.no_plots, on_result=on_result, on_start=on_start,
