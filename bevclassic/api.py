@@ -69,7 +69,9 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, 
     resolution : float
         Metres per pixel of ``query`` (default 0.5, the format's).
     valid : (H, W) bool array, optional
-        Where the sensors observed the ground (default: everywhere).
+        Where the sensors observed the ground (default: everywhere). Give it when the query has
+        unobserved parts: without it they count as ground seen empty, and a wrong placement can
+        then score, and be rated (p_2m), as if it were right.
 
     A :class:`BEVRaster` carries its own resolution and validity: with one, a ``resolution``
     other than its own, or any ``valid``, is refused.
@@ -120,8 +122,8 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
              resolution: float | None = None, bounds: Sequence[float] | None = None,
              query_resolution: float | None = None, query_valid: np.ndarray | None = None,
              classes: Sequence[str] = CLASSES, window: Sequence[float] | None = None,
-             grid_cells: int | tuple[int, int] | None = None, cell_m: float | None = None, preset: str | Mapping | None = None, overrides: Mapping | None = None,
-             localizer=None):
+             grid_cells: int | tuple[int, int] | None = None, cell_m: float | None = None,
+             preset: str | Mapping | None = None, overrides: Mapping | None = None, localizer=None):
     """Localize one BEV query on a map: the whole pipeline in one call.
 
     Parameters
