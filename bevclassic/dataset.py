@@ -909,12 +909,17 @@ class DatasetWriter:
     (windows of any size, a whole city map).
     """
 
-    def __init__(self, root: str | Path, *, classes: Sequence[str] = CLASSES, grid_cells: int = 10,
+    def __init__(self, root: str | Path, *, classes: Sequence[str] = CLASSES, grid_cells: int | None = None,
                  cell_m: float | None = None, overwrite: bool = False, allow_outside_paths: bool = False):
         from ._io import FolderLock
 
         self.root = Path(root)
-        # as the reader checks them: grid_cells=0 wrote a dataset.json that Dataset refuses, 2.7 was cut to 2
+        # the reader refuses the pair; written together, grid_cells was dropped without a word
+        if grid_cells is not None and cell_m is not None:
+            raise ValueError("give grid_cells or cell_m, not both")
+        # as the reader checks them: grid_cells=0 wrote a dataset.json that Dataset refuses, 2.7 was cut to
+        # 2; a whole float (10.0) is read as 10, so it is written as 10
+        grid_cells = 10 if grid_cells is None else _whole(grid_cells)
         if isinstance(grid_cells, bool) or not isinstance(grid_cells, (int, np.integer)) or grid_cells < 1:
             raise ValueError(f"grid_cells must be a positive integer, got {grid_cells!r}")
         if cell_m is not None and (isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.number))

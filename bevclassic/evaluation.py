@@ -337,10 +337,12 @@ def _check_config(out: Path, record: dict) -> list[str]:
             raise ConfigError(f"{out} holds a run with a different dataset or localizer config "
                               f"(see {path}); resuming would mix results. Use a new --out folder.")
         before = old.get("versions") if old is not None else None
-        if isinstance(before, dict) and before != record["versions"]:
-            changed = [f"{k} {before.get(k, '-')} -> {record['versions'].get(k, '-')}"
-                       for k in sorted(set(before) | set(record["versions"]))
-                       if before.get(k) != record["versions"].get(k)]
+        # a key the folder never recorded (a run folder older than its p_2m table hashes) tells
+        # nothing about what wrote its lines: only keys both records hold can have changed
+        changed = ([f"{k} {before[k]} -> {record['versions'][k]}"
+                    for k in sorted(set(before) & set(record["versions"])) if before[k] != record["versions"][k]]
+                   if isinstance(before, dict) else [])
+        if changed:
             notes.append(f"library versions or p_2m tables changed since this run folder was started (its earlier "
                          f"lines were written with the old ones): {', '.join(changed)} "
                          f"(earlier versions kept in {CONFIG_FILE} under earlier_versions)")
@@ -548,6 +550,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
                            plots=plots, wall_s=wall, workers=workers, new=len(todo))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
+    if metrics.get("p_2m_uncalibrated"):
+        tell(f"p_2m is not calibrated here: {metrics['p_2m_uncalibrated']}")
     # a sample that raised scores as a miss like a decline: without a word, a broken option or file
     # reads as a bad localizer (every sample 0 %)
     errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
@@ -730,6 +734,12 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
     from . import metrics as M
     from .report import write_report
 
+    if config.get("calibration") == "none":
+        # no p_2m was estimated: lines an older version wrote with "p_2m": 0.0 (and every line from
+        # now on, without one) score no integrity metrics
+        import dataclasses
+
+        preds = {k: dataclasses.replace(p, p_2m=None, hypotheses=()) for k, p in preds.items()}
     metrics, per_sample = M.score(ds, preds, ids=ids)
     metrics["preset"] = label
     metrics["frames"] = config.get("frames", 1)
@@ -794,7 +804,9 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
     it = o.get("integrity")
     if it:
         at = it["at"]["0.9"]
-        rows.append(("p_2m ECE", "-" if it["ece"] is None else f"{it['ece']:.3f}"))
+        # a feature-matching aligner's p_2m: the table was not fitted on its evidence
+        mark = " (not calibrated)" if metrics.get("p_2m_uncalibrated") else ""
+        rows.append(("p_2m ECE", ("-" if it["ece"] is None else f"{it['ece']:.3f}") + mark))
         rows.append(("p_2m >= 0.9", f"{pct(at['coverage'])} covered, {pct(at['precision'])} within 2 m"))
         rows.append(("sure and wrong", str(it["sure_and_wrong"])))
     t = metrics.get("timing") or {}

@@ -244,7 +244,8 @@ def _check_metrics(m: dict, path: Path) -> None:
 
 def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     """What makes the rows of :func:`compare_table` not a paired comparison: runs of different
-    datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``)."""
+    datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``); and
+    runs whose p_2m is not calibrated (metrics.json's ``p_2m_uncalibrated``)."""
     # by position, not by name: two runs of one name (runs/a/fast, runs/b/fast) were one entry, and a
     # --limit run beside a full one went without the note
     by_ds: dict[str, list[tuple[str, object, object]]] = {}
@@ -263,6 +264,10 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
             parts = "; ".join(f"{n}: {'all' if v is None else f'limit {v}'}" for n, v, _ in named)
             notes.append(f"the runs of {ds} cover different samples ({parts}): their rows are not a paired "
                          f"comparison")
+    raw = [name for name, m, _ in runs if m.get("p_2m_uncalibrated")]
+    if raw:  # their ECE and coverage describe a score the p_2m tables were not fitted for
+        notes.append(f"the p_2m of {', '.join(raw)} is not calibrated (its aligner lacks the evidence the tables "
+                     f"were fitted on): its integrity columns are not comparable")
     return notes
 
 

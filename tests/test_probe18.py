@@ -41,6 +41,13 @@ def test_dataset_writer_refuses_a_grid_its_reader_refuses_and_writes_cell_m(tmp_
     for i, bad in enumerate([0, -50, float("nan"), "50"]):
         with pytest.raises(ValueError, match="cell_m must be a positive number"):
             DatasetWriter(tmp_path / f"c{i}", cell_m=bad)
+    # the pair the reader refuses (grid_cells was dropped without a word), and a whole float as the reader reads it
+    with pytest.raises(ValueError, match="not both"):
+        DatasetWriter(tmp_path / "both", grid_cells=20, cell_m=50)
+    assert not (tmp_path / "both").exists()
+    with DatasetWriter(tmp_path / "f10", grid_cells=10.0):
+        pass
+    assert json.loads((tmp_path / "f10" / "dataset.json").read_text())["grid_cells"] == 10
     # the format's cells of a fixed edge: the tests wrote dataset.json by hand to get them
     _hand_made(tmp_path / "src")
     src = Dataset(tmp_path / "src")
@@ -388,6 +395,45 @@ def test_a_run_resumed_with_another_p_2m_table_says_so(tmp_path):
     _, none = resolve("fast", {"calibration": "none"})
     bc.evaluate(root, tmp_path / "r0", none, plots=False)
     assert not any(k.startswith("p_2m") for k in json.loads((tmp_path / "r0" / "config.json").read_text())["versions"])
+
+
+def test_a_run_folder_older_than_the_table_hashes_resumes_without_a_false_note(tmp_path):
+    """review18b: a run folder written before config.json recorded the p_2m tables' hashes was told on its
+    first resume that the tables had changed (a key it never recorded counted as a change); now only keys
+    both records hold are compared. A calibration-none folder whose lines an older version wrote with
+    "p_2m": 0.0 scores no integrity on resume (it reported ECE 1.000)."""
+    import bevclassic as bc
+    from bevclassic.presets import resolve
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    _, cfg = resolve("fast")
+    bc.evaluate(root, tmp_path / "r", cfg, plots=False)
+    path = tmp_path / "r" / "config.json"
+    rec = json.loads(path.read_text())
+    rec["versions"] = {k: v for k, v in rec["versions"].items() if not k.startswith("p_2m")}
+    path.write_text(json.dumps(rec))
+    run = bc.evaluate(root, tmp_path / "r", cfg, plots=False)
+    assert run.skipped == 2 and not run.notes, run.notes
+    assert "earlier_versions" not in json.loads(path.read_text())
+    _, none = resolve("fast", {"calibration": "none"})
+    bc.evaluate(root, tmp_path / "r0", none, plots=False)
+    lines = [json.loads(t) for t in (tmp_path / "r0" / "predictions.jsonl").read_text().splitlines()]
+    (tmp_path / "r0" / "predictions.jsonl").write_text("".join(json.dumps({**d, "p_2m": 0.0}) + "\n" for d in lines))
+    run = bc.evaluate(root, tmp_path / "r0", none, plots=False)
+    assert run.skipped == 2 and "integrity" not in run.metrics["splits"]["overall"]
+
+
+def test_validate_json_is_one_object_on_a_config_error(tmp_path, capsys):
+    """review18b: validate --json with a refused --set left stdout empty (exit 2); now its report's shape."""
+    from bevclassic.cli import main
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    assert main(["validate", str(root), "--json", "--set", "nope=1"]) == 2
+    out, err = capsys.readouterr()
+    doc = json.loads(out)
+    assert doc["valid"] is False and doc["exit_code"] == 2 and "unknown key 'nope'" in doc["errors"][0] in err
 
 
 # --- a p_2m table refitted in this process is read again --------------------------------------------

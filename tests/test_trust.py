@@ -233,6 +233,9 @@ def test_localize_without_a_p_2m_says_so(tmp_path, capsys):
     assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "b"), *planted]) == 0
     printed = capsys.readouterr().out
     assert ("ACCEPT" in printed or "REJECT" in printed) and "aligner 'test-planted'" in printed
+    assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "c"), *planted, "-q"]) == 0
+    cap = capsys.readouterr()  # the grep-able line stays one line; the note goes to stderr
+    assert cap.out.count("\n") == 1 and "aligner 'test-planted'" in cap.err
 
 
 # -- far look-alikes and the latest frame ---------------------------------------------------
@@ -355,8 +358,9 @@ def test_eval_says_when_its_p_2m_is_not_calibrated(tmp_path):
     """The committed tables are fitted on the correlation aligner's evidence: a run of the paper's
     ORB baseline writes p_2m from the coarse and query features alone, so metrics.json and report.md
     say its integrity metrics describe an uncalibrated score; a `fast` run says nothing of the kind."""
-    from bevclassic.evaluation import evaluate
+    from bevclassic.evaluation import evaluate, run_summary
     from bevclassic.presets import resolve
+    from bevclassic.report import compare_notes
     from bevclassic.synth import write_dataset
 
     write_dataset(tmp_path / "d", seed=7, samples=3, level="noisy", town_size_m=500.0)
@@ -368,3 +372,9 @@ def test_eval_says_when_its_p_2m_is_not_calibrated(tmp_path):
         assert metrics["splits"]["overall"]["integrity"]
         assert ("p_2m_uncalibrated" in metrics) is flagged, preset
         assert ("not calibrated for this aligner" in report) is flagged and ("aligner 'orb'" in report) is flagged
+        # the terminal table, eval --json's results and eval-compare say it too (review18b)
+        rows = dict(run_summary(metrics))
+        assert rows["p_2m ECE"].endswith("(not calibrated)") is flagged
+    notes = compare_notes([(p, json.loads((tmp_path / p / "metrics.json").read_text()), {"dataset": "d"})
+                           for p in ("paper-orb", "fast")])
+    assert len(notes) == 1 and "p_2m of paper-orb is not calibrated" in notes[0]

@@ -697,9 +697,9 @@ class CorrelationAligner:
         #: in eval/results/fine.md
         seed_flip: bool = False
         #: an unsure, well-matching answer is searched again at the last level along its road,
-        #: +-this many metres either way, at its heading and its reverse, every 3 m (0 = off; below
-        #: 3 m only the answer's own point, turned round; a one-level search has no finer level to
-        #: do it at). Where a road looks alike further along, the coarser levels lose the truth's
+        #: +-this many metres either way, at its heading and its reverse, every CORRIDOR_STEP_M (3 m;
+        #: a shorter reach searches only the answer's own point, turned round; 0 = off; a one-level
+        #: search has no finer level to do it at). Where a road looks alike further along, the coarser levels lose the truth's
         #: basin to slid peaks before the last level sees it
         corridor_reach_m: float = option(40.0, ge=0.0, le=200.0)
         #: ... only when the answer's level-0 confidence is below this

@@ -47,14 +47,16 @@ def run(args) -> int:
     unrated = loc.config.calibration == "none"
     decision = "UNRATED" if unrated else ("ACCEPT" if b["accept"] else "REJECT")
     p_text = "no p_2m (calibration none)" if unrated else f"p_2m {b['p_2m']:.3f}"
-    if args.quiet:  # one line a script can grep
-        print(f"{args.sample_id}: {decision} {p_text}")
-        return 0
-    print(f"{args.sample_id}: {verdict}")
-    print(f"  {decision}    {p_text}" + ("" if unrated else f" (threshold accept_p_2m {b['accept_p_2m']:.2f})"))
     from ..integrity import uncalibrated_reason
 
     why = uncalibrated_reason(loc.config)
+    if args.quiet:  # one line a script can grep (the note on stderr, where it cannot break the grep)
+        print(f"{args.sample_id}: {decision} {p_text}")
+        if why:
+            print(f"bevclassic localize: note: {why}", file=sys.stderr)
+        return 0
+    print(f"{args.sample_id}: {verdict}")
+    print(f"  {decision}    {p_text}" + ("" if unrated else f" (threshold accept_p_2m {b['accept_p_2m']:.2f})"))
     if why:
         print(f"  note      {why}")
     if b["pose"]:
