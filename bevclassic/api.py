@@ -179,7 +179,10 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
             raise ValueError(f"cell_m must be a positive number of metres, got {cell_m!r}")
         grid = SearchGrid.of_cell_size(bounds, float(cell_m))
     else:
-        grid = SearchGrid(bounds, 10 if grid_cells is None else grid_cells)
+        try:
+            grid = SearchGrid(bounds, 10 if grid_cells is None else grid_cells)
+        except ValueError as e:  # the grid says "cells ..."; the caller wrote grid_cells=
+            raise ValueError(f"grid_cells: {e}") from None
     if not m.frame.contains(grid.window):
         raise ValueError(f"window {grid.window} is not inside the map bounds {m.bounds}")
     # as the dataset reader's check: finer cells mean nothing, and the per-cell score arrays grow without

@@ -275,15 +275,10 @@ def p2m_tables(config: Mapping) -> dict[str, str]:
     refit mixes two calibrations in one ECE, so :func:`evaluate` records them beside the versions."""
     import hashlib
 
-    from .integrity import CALIBRATION_DIR, family_of
+    from .integrity import table_paths
     from .localizer import LocalizerConfig
 
-    c = LocalizerConfig.from_mapping(config)
-    if c.calibration == "none":
-        return {}
-    fam = family_of(c)
-    paths = ([CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"] if c.calibration == "auto"
-             else [Path(c.calibration)])
+    paths = [p for p in table_paths(LocalizerConfig.from_mapping(config)) if p is not None]
     return {f"p_2m table {p.name}": hashlib.sha1(p.read_bytes()).hexdigest()[:12] for p in paths if p.is_file()}
 
 

@@ -65,7 +65,7 @@ from .errors import ConfigError
 from .geometry import Pose2D, wrap_angle
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
-           "uncalibrated_reason", "family_of", "load_model", "fit_model", "best_pose", "CALIBRATION_DIR", "AreaCorrection",
+           "uncalibrated_reason", "table_paths", "family_of", "load_model", "fit_model", "best_pose", "CALIBRATION_DIR", "AreaCorrection",
            "load_area_correction", "search_scale", "WINDOW_KM2"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "calibration"
@@ -603,14 +603,23 @@ def _load(path: str, stamp: tuple[int, int] | None = None) -> P2MModel:
     return P2MModel.from_dict(load_config_json(p), where=str(p))
 
 
+def table_paths(config) -> tuple[Path | None, Path | None]:
+    """(the p_2m table, the area correction) files a localizer configuration uses: the family's
+    committed pair for ``auto``, the named table alone (used as it is) for a path, none for ``none``."""
+    name = config.calibration
+    if name == "none":
+        return None, None
+    if name == "auto":
+        fam = family_of(config)
+        return CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"
+    return Path(name), None
+
+
 def load_model(config) -> P2MModel | None:
     """The table ``config.calibration`` names (None for ``none``); loaded once per path and file
     version (its modification time and size)."""
-    name = config.calibration
-    if name == "none":
-        return None
-    path = CALIBRATION_DIR / f"{family_of(config)}.json" if name == "auto" else Path(name)
-    return _load(str(path), _stamp(path))
+    path, _ = table_paths(config)
+    return None if path is None else _load(str(path), _stamp(path))
 
 
 def search_scale(window) -> float:
@@ -661,10 +670,8 @@ def _load_area(path: str, stamp: tuple[int, int] | None = None) -> AreaCorrectio
 def load_area_correction(config) -> AreaCorrection | None:
     """The family's area correction, beside its table (None for ``calibration=none`` or a
     table given by path, which is used as it is)."""
-    if config.calibration != "auto":
-        return None
-    path = CALIBRATION_DIR / f"{family_of(config)}_area.json"
-    return _load_area(str(path), _stamp(path))
+    _, path = table_paths(config)
+    return None if path is None else _load_area(str(path), _stamp(path))
 
 
 def slide_cap(features: dict) -> float:

@@ -83,3 +83,16 @@ def test_evaluate_without_config_runs_the_default_preset(tmp_path):
     run = bc.evaluate(tmp_path / "ds", tmp_path / "run", plots=False)
     assert run.new == 2 and run.metrics["preset"] == DEFAULT_PRESET
     assert run.metrics["splits"]["overall"]["recall_m"]["2"] == 1.0
+
+
+def test_localize_names_grid_cells_as_the_caller_wrote_it():
+    """bc.localize(grid_cells=0) said "cells must be ...", a name the caller never wrote (review18b)."""
+    import bevclassic as bc
+
+    q = np.zeros((6, 200, 200), np.float32)
+    q[0, 90:110] = 1
+    m = np.zeros((6, 1000, 1000), np.float32)
+    m[0, 400:600] = 1
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match=r"^grid_cells: .*got " + str(bad)):
+            bc.localize(q, m, resolution=0.5, bounds=(0, 0, 500, 500), grid_cells=bad)

@@ -212,7 +212,7 @@ def test_bev_camera_set_on_a_sweep_without_cameras_is_refused(tmp_path, capsys):
     out = tmp_path / "o"
     # the option (here a typo) was dropped without a word and the lidar BEV written, exit 0
     assert main(["bev", str(tmp_path / "sweep.npy"), "--out", str(out), "--camera-set", "camera.ipm.max_rnge_m=30",
-                 "-q"]) == 1
+                 "-q"]) == 2  # a usage error, as a bad --camera-set key is (review18b: it was exit 1)
     err = capsys.readouterr().err
     assert "--camera-set camera.ipm.max_rnge_m=30 applies to a sample with sensors.cameras" in err
     assert not out.exists()

@@ -146,11 +146,11 @@ def run(args) -> int:
     check_own_folder(out, "bev.json", "bev output folder")  # before the folder and its lock are made
     inputs, name = _load_input(args)  # the arguments checked (no folder made for a wrong one); read below
     if getattr(args, "camera_set", None) and not inputs.sensors.get("cameras"):
-        # the camera section runs only for a sample with cameras: the options (a typo too) were ignored
-        from ..errors import InputError
-
-        raise InputError(f"--camera-set {' '.join(args.camera_set)} applies to a sample with sensors.cameras; "
-                         f"{name} has none (its BEV is the lidar's alone)", file=Path(args.source))
+        # the camera section runs only for a sample with cameras: the options (a typo too) were ignored;
+        # a usage error (exit 2), as a bad --camera-set key is
+        print(f"bevclassic bev: error: {args.source}: --camera-set {' '.join(args.camera_set)} applies to a sample "
+              f"with sensors.cameras; {name} has none (its BEV is the lidar's alone)", file=sys.stderr)
+        return 2
     from ..errors import ConfigError
     from ..registry import create
 
