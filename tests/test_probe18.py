@@ -473,3 +473,20 @@ def test_a_localizer_given_a_preset_name_says_how_to_pass_one():
     with pytest.raises(ConfigError, match=r"a preset by name is bc.Localizer\(bc.preset\('fast'\)\)"):
         bc.Localizer("fast")
     assert bc.Localizer(bc.preset("fast")).config.aligner.name == "correlation"
+
+
+def test_the_default_header_keeps_the_sample_digests_of_older_run_folders(tmp_path):
+    """The resume digest hashes dataset.json's grid and classes only when they are not the default, so a
+    run folder written before that change resumes its lines. Pinned: the digests of the hand-made dataset
+    with every file's time set, as b627c3f (before the change) computes them (review18b: the test above
+    compares digests this code computed, which cannot catch a change)."""
+    import os
+
+    from bevclassic.dataset import Dataset
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    for p in root.rglob("*"):
+        os.utime(p, ns=(1_700_000_000_000_000_000, 1_700_000_000_000_000_000))
+    ds = Dataset(root)
+    assert {s.id: ds.digest(s) for s in ds.samples} == {"s0": "d9afe121b78e62d7", "s1": "b7b4c30bc786a99b"}
