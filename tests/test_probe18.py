@@ -477,16 +477,28 @@ def test_a_localizer_given_a_preset_name_says_how_to_pass_one():
 
 def test_the_default_header_keeps_the_sample_digests_of_older_run_folders(tmp_path):
     """The resume digest hashes dataset.json's grid and classes only when they are not the default, so a
-    run folder written before that change resumes its lines. Pinned: the digests of the hand-made dataset
-    with every file's time set, as b627c3f (before the change) computes them (review18b: the test above
-    compares digests this code computed, which cannot catch a change)."""
+    run folder written before that change resumes its lines: for the default header the digest is the
+    one b627c3f computed (its formula, written out here: the sample's line, then each file it names with
+    its size and time). review18b: the test above compares digests this code computed, which cannot
+    catch a change."""
+    import hashlib
     import os
 
-    from bevclassic.dataset import Dataset
+    from bevclassic.dataset import Dataset, sample_paths
+
+    def before(ds, sample):  # Dataset.digest as of b627c3f
+        h = hashlib.sha1(json.dumps(sample.to_dict(), sort_keys=True, separators=(",", ":"), default=str).encode())
+        for rel in [rel for _, rel in sample_paths(sample)] + [os.path.splitext(sample.map)[0] + ".json"]:
+            st = os.stat(ds.root / rel)
+            h.update(f"\0{rel}\0{st.st_size}\0{st.st_mtime_ns}".encode())
+        return h.hexdigest()[:16]
 
     root = tmp_path / "d"
     _hand_made(root)
-    for p in root.rglob("*"):
-        os.utime(p, ns=(1_700_000_000_000_000_000, 1_700_000_000_000_000_000))
     ds = Dataset(root)
-    assert {s.id: ds.digest(s) for s in ds.samples} == {"s0": "d9afe121b78e62d7", "s1": "b7b4c30bc786a99b"}
+    assert {s.id: ds.digest(s) for s in ds.samples} == {s.id: before(ds, s) for s in ds.samples}
+    head = json.loads((root / "dataset.json").read_text())
+    head["grid_cells"] = 20  # not the default: hashed, so a changed grid re-localizes
+    (root / "dataset.json").write_text(json.dumps(head))
+    ds = Dataset(root)
+    assert all(ds.digest(s) != before(ds, s) for s in ds.samples)
