@@ -1107,7 +1107,8 @@ def test_eval_compare_says_when_the_runs_are_of_different_datasets_or_samples(tm
         assert main(["eval", str(ds), "--out", str(tmp_path / name), "-q", "--no-plots", *PLANTED_SET, *extra]) == 0
     capsys.readouterr()
     assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "ra_again")]) == 0
-    assert "note" not in capsys.readouterr().err                      # same dataset, same samples
+    # same dataset, same samples: no pairing note (the planted aligner's p_2m is noted as uncalibrated)
+    assert "paired comparison" not in capsys.readouterr().err
     md = tmp_path / "t.md"
     assert main(["eval-compare", str(tmp_path / "ra"), str(tmp_path / "rb"), "--out", str(md)]) == 0
     err = capsys.readouterr().err
