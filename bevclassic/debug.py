@@ -353,14 +353,17 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
         err = {"position_m": result.pose.distance(truth),
                "heading_deg": math.degrees(result.pose.yaw_error(truth))}
     true_cell = grid.cell_of(truth.xy) if truth is not None and grid.contains(truth.xy) else None
+    rated = localizer.config.calibration != "none"
     bundle = {
         "sample": sample_id,
         "config": config_record if config_record is not None else localizer.config.to_mapping(),
         "window": list(grid.window), "grid_cells": grid.cells,
         "truth": truth.to_dict() if truth else None, "true_cell": list(true_cell) if true_cell else None,
         "ok": result.ok, "reason": result.reason, "pose": result.pose.to_dict() if result.pose else None,
-        "confidence": result.confidence, "p_2m": result.p_2m,
-        "accept": bool(result.pose is not None and result.p_2m >= localizer.config.accept_p_2m),
+        # calibration none estimates no p_2m: null, as predictions.jsonl leaves it out (0.0 read as a
+        # confident rejection)
+        "confidence": result.confidence, "p_2m": result.p_2m if rated else None,
+        "accept": bool(result.pose is not None and result.p_2m >= localizer.config.accept_p_2m) if rated else None,
         "accept_p_2m": localizer.config.accept_p_2m,
         "hypotheses": [dict(h.to_dict(), error_m=h.pose.distance(truth) if truth is not None else None)
                        for h in result.hypotheses],

@@ -230,6 +230,8 @@ def test_localize_without_a_p_2m_says_so(tmp_path, capsys):
     assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "a"), *planted,
                  "--set", "calibration=none", "-q"]) == 0
     assert capsys.readouterr().out.strip() == "s000: UNRATED no p_2m (calibration none)"
+    b = json.loads((tmp_path / "a" / "bundle.json").read_text())
+    assert b["p_2m"] is None and b["accept"] is None  # not 0.0 / false: nothing was estimated
     assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "b"), *planted]) == 0
     printed = capsys.readouterr().out
     assert ("ACCEPT" in printed or "REJECT" in printed) and "aligner 'test-planted'" in printed
