@@ -948,6 +948,7 @@ class DatasetWriter:
             self._release()
             raise
         self._ids: set[str] = set()
+        self._map_bounds: dict[str, tuple[float, float, float, float]] = {}  # of the maps written here
 
     @staticmethod
     def check_target(root: str | Path, *, overwrite: bool = False) -> None:
@@ -991,6 +992,7 @@ class DatasetWriter:
         write_bitmask_png(self.root / rel, raster.layers)
         side = {"resolution_m": raster.resolution, "bounds": list(raster.bounds)}
         (self.root / rel).with_suffix(".json").write_text(json.dumps(side) + "\n")
+        self._map_bounds[rel] = tuple(float(v) for v in raster.bounds)
         return rel
 
     def write_query(self, name: str, query: BEVRaster, *, write_valid: bool | None = None) -> tuple[str, str | None]:
@@ -1010,9 +1012,19 @@ class DatasetWriter:
 
     def add_sample(self, sample: Sample | Mapping) -> None:
         d = sample.to_dict() if isinstance(sample, Sample) else dict(sample)
-        Sample.from_dict(d, file=self.root / "samples.jsonl", line=len(self._ids) + 1)  # fail early
+        parsed = Sample.from_dict(d, file=self.root / "samples.jsonl", line=len(self._ids) + 1)  # fail early
         if d["id"] in self._ids:
             raise ValueError(f"duplicate sample id {d['id']!r}")
+        if self.header.cell_m is not None:
+            # cells of a fixed edge need windows of whole multiples of it (the reader refused the dataset)
+            window = parsed.window if parsed.window is not None else self._map_bounds.get(parsed.map)
+            if window is not None:
+                from .grid import SearchGrid
+
+                try:
+                    SearchGrid.of_cell_size(window, self.header.cell_m)
+                except ValueError as e:
+                    raise ValueError(f"sample {d['id']!r}: {e}") from None
         self._ids.add(d["id"])
         self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
         self._f.flush()

@@ -493,10 +493,11 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         retry: set[str] = set()
         if pred_path.exists():
             earlier = read_predictions(pred_path, repair_torn_tail=True)
-            known = {s.id for s in ds.samples}
-            gone = [p for k, p in earlier.items() if k not in known]
-            if gone:  # a dataset shrunk since: scored by nobody, and metrics.score_files refuses such a file
-                first = min(gone, key=lambda p: p.source[1] if p.source else 0)
+            from .metrics import predictions_of_no_sample
+
+            gone = predictions_of_no_sample(ds, earlier)
+            if gone:  # a dataset shrunk since: scored by nobody (metrics.score_files scores it with ids=)
+                first = gone[0]
                 tell(f"{len(gone)} line(s) of {PREDICTIONS_FILE} name samples the dataset no longer holds (first: "
                      f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
             retry = {k for k, p in earlier.items() if k in wanted and is_error(p)}

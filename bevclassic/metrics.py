@@ -304,12 +304,21 @@ def score_files(dataset_dir: str | Path, predictions_path: str | Path, *,
     if not preds and len(ds):  # an empty (or truncated to nothing) file would score as all misses
         raise InputError(f"holds no prediction line: all {len(ds)} samples would score as misses",
                          file=predictions_path)
-    known = {s.id for s in ds}
-    unknown = [p for k, p in preds.items() if k not in known]
-    if unknown:  # predictions of another dataset would score as all misses
-        first = min(unknown, key=lambda p: p.source[1] if p.source else 0)
+    unknown = predictions_of_no_sample(ds, preds)
+    if unknown and ids is None:  # predictions of another dataset would score as all misses
+        first = unknown[0]
         raise InputError(f"no sample {first.id!r} in {ds.root / 'samples.jsonl'} ({len(unknown)} of {len(preds)} "
-                         f"prediction ids are not in the dataset: predictions of another dataset?)",
+                         f"prediction ids are not in the dataset: predictions of another dataset? ids= scores "
+                         f"the samples it names)",
                          file=predictions_path, line=first.source[1] if first.source else None, key="id")
+    if unknown:  # a run whose dataset shrank since (eval keeps such lines): ids= says which samples count
+        gone = {p.id for p in unknown}
+        preds = {k: p for k, p in preds.items() if k not in gone}
     metrics, _ = score(ds, preds, ids=ids)
     return metrics
+
+
+def predictions_of_no_sample(ds: Dataset, preds: Mapping[str, Prediction]) -> list[Prediction]:
+    """The prediction lines whose id names no sample of ``ds``, in file order."""
+    known = {s.id for s in ds}
+    return sorted((p for k, p in preds.items() if k not in known), key=lambda p: p.source[1] if p.source else 0)

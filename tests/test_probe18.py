@@ -59,6 +59,17 @@ def test_dataset_writer_refuses_a_grid_its_reader_refuses_and_writes_cell_m(tmp_
     assert head["cell_m"] == 50.0 and "grid_cells" not in head
     ds = Dataset(tmp_path / "city")
     assert ds.grid(ds["s1"]).shape == (4, 6)  # the 300 m x 200 m map in 50 m cells
+    # a window (or, without one, the whole map) that cells of that edge do not tile was written, and the
+    # reader then refused the dataset (review18b): now refused where it is added, naming the sample
+    with DatasetWriter(tmp_path / "c70", cell_m=70) as w:
+        rel = w.add_map("town", src.load_map("maps/town.png"))
+        q, valid = w.write_query("s1", src.load_query(src["s1"]))
+        base = {"map": rel, "pose": src["s1"].pose.to_dict(), "query": q}
+        with pytest.raises(ValueError, match="sample 'whole': .* is not a whole multiple of cell_m 70"):
+            w.add_sample({"id": "whole", **base})
+        w.add_sample({"id": "tiled", **base, "window": [1000.0, 2000.0, 1140.0, 2140.0]})
+    ds = Dataset(tmp_path / "c70")
+    assert [s.id for s in ds.samples] == ["tiled"] and ds.grid(ds["tiled"]).shape == (2, 2)
 
 
 # --- overrides from Python: the dotted keys of --set, as the refusal of a list says ----------------
@@ -317,6 +328,15 @@ def test_eval_says_when_predictions_name_samples_the_dataset_no_longer_holds(tmp
     assert any("1 line(s) of predictions.jsonl name samples the dataset no longer holds (first: s1" in n
                for n in run.notes), run.notes
     assert set(read_predictions(tmp_path / "r" / "predictions.jsonl")) == {"s0", "s1"}  # kept
+    # re-scored from its files: refused as predictions of another dataset, unless ids= names the samples
+    # to score (review18b: it was refused even then)
+    from bevclassic.errors import InputError
+    from bevclassic.metrics import score_files
+
+    with pytest.raises(InputError, match="no sample 's1'.*ids= scores the samples it names"):
+        score_files(root, tmp_path / "r" / "predictions.jsonl")
+    again = score_files(root, tmp_path / "r" / "predictions.jsonl", ids=["s0"])
+    assert again["n_samples"] == 1 and again["splits"]["overall"] == run.metrics["splits"]["overall"]
 
 
 # --- an option of a nested group named where it lives ---------------------------------------------
