@@ -178,7 +178,8 @@ def main(argv=None) -> int:
         p = REPO / "bevclassic" / "calibration" / f"{fam}.json"
         if p.is_file():
             tables[fam] = json.loads(p.read_text())["meta"]
-    argv_out = ([] if args.sets == list(SETS) else ["--sets", *args.sets]) + ([] if work == REPO / "runs" / "trust" else ["--work", str(work)])
+    argv_out = ([] if args.sets == list(SETS) else ["--sets", *args.sets]) \
+        + ([] if work == REPO / "runs" / "trust" else ["--work", str(work)])
     lines = _common.header("p_2m integrity on held-out seeds", __file__, argv_out, python=".venv/bin/python")
     lines += [f"Datasets and runs under `{args.work}` (resumable: a table refitted since needs a fresh one); data "
               "from `BEVCLASSIC_DATA` or `../shared/data`. "

@@ -361,7 +361,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
             else:
                 states.append((float(yaws[k]), xy0[r, c], float(vol[k, r, c]),
                                float(vol[k, r, c]), True))
-    debug["level0_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
+    debug["level0_states"] = _recorded(states)
     debug["level_process_s"] = [time.process_time() - t_level]
 
     # -- finer levels: local search around each hypothesis ----------------------------------
@@ -383,7 +383,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
             for i, r in zip(group, res):
                 refined[i] = (*r, states[i][3], states[i][4])
         states = refined
-        debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
+        debug[f"level{li}_states"] = _recorded(states)
         debug["level_process_s"].append(time.process_time() - t_level - sum(debug["level_process_s"]))
     answer = _answer(states, cfg.seed_margin)
     second = _second_peak(vol, yaws, xy0, _state_pose(answer), cfg)
@@ -417,7 +417,7 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
                 # the last level's states are what the evidence reads (p_2m): the corridor's
                 # placement is one of them
                 li = len(levels) - 1
-                debug[f"level{li}_states"] = [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
+                debug[f"level{li}_states"] = _recorded(states)
             if replaced:
                 answer = best
                 second = _second_peak(vol, yaws, xy0, _state_pose(answer), cfg)
@@ -426,6 +426,12 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     peak = Peak(_state_pose(answer), score)
     debug["alternatives"] = _alternatives(states, answer)
     return peak, max(s0, 1e-9), second, debug
+
+
+def _recorded(states: list) -> list:
+    """A level's states as ``debug["level<i>_states"]`` records them (what the p_2m evidence and the
+    diagnoses read): (yaw_deg, xy to the cm, score, is the seed's)."""
+    return [(y, tuple(np.round(p, 2)), sc, sd) for y, p, sc, _, sd in states]
 
 
 def _second_peak(vol: np.ndarray, yaws: np.ndarray, xy0: np.ndarray, ans: Pose2D, cfg) -> float:
@@ -699,8 +705,8 @@ class CorrelationAligner:
         #: an unsure, well-matching answer is searched again at the last level along its road,
         #: +-this many metres either way, at its heading and its reverse, every CORRIDOR_STEP_M (3 m;
         #: a shorter reach searches only the answer's own point, turned round; 0 = off; a one-level
-        #: search has no finer level to do it at). Where a road looks alike further along, the coarser levels lose the truth's
-        #: basin to slid peaks before the last level sees it
+        #: search has no finer level to do it at). Where a road looks alike further along, the
+        #: coarser levels lose the truth's basin to slid peaks before the last level sees it
         corridor_reach_m: float = option(40.0, ge=0.0, le=200.0)
         #: ... only when the answer's level-0 confidence is below this
         corridor_below: float = option(0.05, ge=0.0, le=1.0)

@@ -25,7 +25,9 @@ def add_arguments(p):
     add_allow_outside(p)
     p.add_argument("--out", help="dataset: cache folder (default: the one eval reads, "
                                  "<dataset>/.cache/index or $BEVCLASSIC_INDEX_CACHE); map: the .npz file")
-    p.add_argument("--preset", default=None, help="preset name, a JSON config file or an eval run folder (its config.json) whose retriever is indexed")
+    p.add_argument("--preset", default=None,
+                   help="preset name, a JSON config file or an eval run folder (its config.json) whose "
+                        "retriever is indexed")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, as in `bevclassic eval` (e.g. --set "
                         "retriever.options.coarse_resolution=8)")

@@ -13,9 +13,9 @@ def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout: valid, errors, warnings and the summary "
                         "(also when the dataset is invalid; the exit code is 1 then)")
     p.add_argument("--preset", default=None,
-                   help="check the dataset against this localizer config (a preset name, JSON file or eval run folder): its "
-                        "stages' options, the query sizes its retriever needs, the sensors its segmenter needs "
-                        "(default: fast)")
+                   help="check the dataset against this localizer config (a preset name, JSON file or eval "
+                        "run folder): its stages' options, the query sizes its retriever needs, the sensors its "
+                        "segmenter needs (default: fast)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override as for eval, e.g. --set retriever.name=correlation")
     from . import add_allow_outside
