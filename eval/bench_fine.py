@@ -92,14 +92,37 @@ def loss_label(rec: dict) -> str:
     return "final_pick"
 
 
+#: written into a cache folder: how its retrievals were made. Before session 19 the cache held
+#: retrievals of an index built per window (``Localizer.prepare``), where eval serves a window as a
+#: view of its map's index (``Localizer.localize_sample``); near a window's edge the two differ (on
+#: clean seed 9, sample 10, coarse margins 0.165 and 0.065), so those caches are refused
+CACHE_KIND = "retrievals of Localizer.localize_sample's index (a view of the map's index where the retriever has one)"
+
+
 class RetrievalCache:
-    """Coarse retrievals per sample on disk (they do not depend on the fine stage)."""
+    """Coarse retrievals per sample on disk (they do not depend on the fine stage), made from the
+    index eval uses (:meth:`Localizer.localize_sample`)."""
 
     def __init__(self, root: Path | None, loc: Localizer):
         self.root = root
         self.loc = loc
         self._index_key = None
         self._index = None
+        if root is not None:
+            marker = root / "KIND"
+            if root.is_dir() and any(root.iterdir()) and not marker.is_file():
+                raise SystemExit(f"{root}: a retrieval cache of an older bench_fine.py (retrievals of a per-window "
+                                 "index, which eval no longer uses): give a new --cache folder")
+            root.mkdir(parents=True, exist_ok=True)
+            marker.write_text(CACHE_KIND + "\n", encoding="utf-8")
+
+    def _index_for(self, ds: Dataset, sample, window, grid):
+        from bevclassic.mapindex import supports_map_index
+
+        loc = self.loc
+        if supports_map_index(loc.retriever):
+            return loc.retriever.view(loc._cache.maps.get(ds, sample.map, loc.retriever, sample=sample), grid)
+        return loc.prepare(window, grid)
 
     def get(self, ds: Dataset, sample, query, window, grid):
         path = None
@@ -110,7 +133,7 @@ class RetrievalCache:
         key = (str(ds.root), sample.map, grid.window)
         if key != self._index_key:
             self._index, self._index_key = None, None
-            self._index, self._index_key = self.loc.prepare(window, grid), key
+            self._index, self._index_key = self._index_for(ds, sample, window, grid), key
         retrieval = self.loc.retriever.retrieve(query, self._index)
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
