@@ -155,7 +155,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         ``.ok``, ``.pose`` (:class:`~bevclassic.geometry.Pose2D`, world frame), ``.p_2m``,
         ``.hypotheses``, ``.reason`` when not ok.
     """
-    from .grid import SearchGrid
+    from .grid import SearchGrid, grid_spec
     from .localizer import Localizer
     from .presets import resolve
     from .stages import SensorInput
@@ -172,17 +172,10 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         raise TypeError(f"localizer must be a bc.Localizer, got {type(localizer).__name__} {localizer!r:.60}; "
                         "a preset by name is preset=...")
     bounds = tuple(float(v) for v in (window if window is not None else m.bounds))
-    if cell_m is not None:  # the format's cells of a fixed edge (a dataset.json with cell_m)
-        if grid_cells is not None:
-            raise ValueError(f"give grid_cells or cell_m, not both (got {grid_cells!r} and {cell_m!r})")
-        if isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.number)):
-            raise ValueError(f"cell_m must be a positive number of metres, got {cell_m!r}")
-        grid = SearchGrid.of_cell_size(bounds, float(cell_m))
-    else:
-        try:
-            grid = SearchGrid(bounds, 10 if grid_cells is None else grid_cells)
-        except ValueError as e:  # the grid says "cells ..."; the caller wrote grid_cells=
-            raise ValueError(f"grid_cells: {e}") from None
+    # the dataset reader's check (one validator); its error names the argument as the caller wrote it
+    # (the grid's own says "cells"), GridSpecError being a ValueError
+    cells, cell_m = grid_spec(grid_cells, cell_m)
+    grid = SearchGrid(bounds, cells) if cell_m is None else SearchGrid.of_cell_size(bounds, cell_m)
     if not m.frame.contains(grid.window):
         raise ValueError(f"window {grid.window} is not inside the map bounds {m.bounds}")
     # as the dataset reader's check: finer cells mean nothing, and the per-cell score arrays grow without

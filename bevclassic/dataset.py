@@ -29,7 +29,7 @@ import numpy as np
 from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
-from .grid import SearchGrid
+from .grid import GridSpecError, SearchGrid, grid_spec
 from .raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
                      read_bitmask_png, write_bitmask_png)
 
@@ -444,20 +444,16 @@ class Dataset:
                 or not all(isinstance(c, str) and c for c in classes) or len(set(classes)) != len(classes)):
             raise DatasetError(f"must be a list of 1-8 distinct class names, got {classes!r}", file=path,
                                key="classes")
-        if "grid_cells" not in d and d.get("cell_m") is None:
+        if d.get("grid_cells") is None and d.get("cell_m") is None:
             # a default would score top-1x1 / top-3x3 on a grid the dataset's author never chose
             raise DatasetError("missing required key (or cell_m, cells of a fixed edge in metres): the search "
                                "window is cut into grid_cells x grid_cells cells (the paper: 10)", file=path,
                                key="grid_cells")
-        cells = _whole(d.get("grid_cells", 10))
-        if isinstance(cells, bool) or not isinstance(cells, int) or cells < 1:
-            raise DatasetError(f"must be a positive integer, got {cells!r}", file=path, key="grid_cells")
-        cell_m = d.get("cell_m")
-        if cell_m is not None:
-            if "grid_cells" in d:
-                raise DatasetError("give grid_cells or cell_m, not both", file=path, key="cell_m")
-            cell_m = _num(cell_m, file=path, line=None, key="cell_m", positive=True)
-        return DatasetHeader(tuple(classes), cells, FORMAT_VERSION, cell_m)
+        try:  # the format's grid_cells is one number (a square grid)
+            cells, cell_m = grid_spec(d.get("grid_cells"), d.get("cell_m"), pairs=False)
+        except GridSpecError as e:
+            raise DatasetError(e.problem, file=path, key=e.field) from None
+        return DatasetHeader(tuple(classes), 10 if cells is None else cells, FORMAT_VERSION, cell_m)
 
     # -- access ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -914,19 +910,11 @@ class DatasetWriter:
         from ._io import FolderLock
 
         self.root = Path(root)
-        # the reader refuses the pair; written together, grid_cells was dropped without a word
-        if grid_cells is not None and cell_m is not None:
-            raise ValueError("give grid_cells or cell_m, not both")
-        # as the reader checks them: grid_cells=0 wrote a dataset.json that Dataset refuses, 2.7 was cut to
-        # 2; a whole float (10.0) is read as 10, so it is written as 10
-        grid_cells = 10 if grid_cells is None else _whole(grid_cells)
-        if isinstance(grid_cells, bool) or not isinstance(grid_cells, (int, np.integer)) or grid_cells < 1:
-            raise ValueError(f"grid_cells must be a positive integer, got {grid_cells!r}")
-        if cell_m is not None and (isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.number))
-                                   or not math.isfinite(cell_m) or cell_m <= 0):
-            raise ValueError(f"cell_m must be a positive number of metres, got {cell_m!r}")
-        self.header = DatasetHeader(tuple(classes), int(grid_cells),
-                                    cell_m=None if cell_m is None else float(cell_m))
+        # as the reader checks them (one validator): grid_cells=0 wrote a dataset.json that Dataset refuses,
+        # 2.7 was cut to 2, the pair dropped grid_cells without a word; a whole float (10.0) is read as 10,
+        # so it is written as 10. The error names the argument (GridSpecError, a ValueError).
+        cells, cell_m = grid_spec(grid_cells, cell_m, pairs=False)
+        self.header = DatasetHeader(tuple(classes), 10 if cells is None else cells, cell_m=cell_m)
         # before the lock file is made (never in someone's folder), and a running build named (read-only)
         self.check_target(self.root, overwrite=overwrite)
         self.root.mkdir(parents=True, exist_ok=True)
@@ -1019,8 +1007,6 @@ class DatasetWriter:
             # cells of a fixed edge need windows of whole multiples of it (the reader refused the dataset)
             window = parsed.window if parsed.window is not None else self._map_bounds.get(parsed.map)
             if window is not None:
-                from .grid import SearchGrid
-
                 try:
                     SearchGrid.of_cell_size(window, self.header.cell_m)
                 except ValueError as e:

@@ -11,17 +11,67 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SearchGrid", "grid_shape"]
+__all__ = ["SearchGrid", "GridSpecError", "grid_spec", "grid_shape"]
 
 
-def grid_shape(cells) -> tuple[int, int]:
+class GridSpecError(ValueError):
+    """A ``grid_cells`` / ``cell_m`` no window can be cut by. ``field`` names the value, ``problem`` says
+    what is wrong without naming it, so that each caller names it as its user wrote it (the dataset
+    reader: dataset.json's key; ``bc.localize``, ``DatasetWriter`` and :class:`SearchGrid`: the argument,
+    as ``str(e)`` does)."""
+
+    def __init__(self, field: str, problem: str):
+        super().__init__(f"{field}: {problem}")
+        self.field, self.problem = field, problem
+
+
+def _count(v) -> int | None:
+    """``v`` as a positive int, or None. A whole float is its int: JSON does not tell 10.0 from 10, and
+    writers such as numpy's floats or JavaScript give it so."""
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        return None
+    return int(v)
+
+
+def grid_shape(cells, *, name: str = "cells") -> tuple[int, int]:
     """(rows, cols) of ``cells``: a positive integer (a square grid) or a (rows, cols) pair;
-    anything else raises ValueError. Stored forms keep a square grid as one number."""
+    anything else raises GridSpecError (a ValueError) naming it ``name``. Stored forms keep a
+    square grid as one number."""
     shape = tuple(cells) if isinstance(cells, (tuple, list)) else (cells, cells)
-    if len(shape) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
-                                  for v in shape):
-        raise ValueError(f"cells must be a positive integer or (rows, cols), got {cells!r}")
-    return int(shape[0]), int(shape[1])
+    counts = [_count(v) for v in shape]
+    if len(counts) != 2 or None in counts:
+        raise GridSpecError(name, f"must be a positive integer or (rows, cols), got {cells!r}")
+    return counts[0], counts[1]
+
+
+def grid_spec(grid_cells=None, cell_m=None, *, pairs: bool = True,
+              default: int = 10) -> tuple[int | tuple[int, int] | None, float | None]:
+    """How a window is cut into cells, checked once for every caller (the dataset reader and writer,
+    ``bc.localize``, :class:`SearchGrid`): ``grid_cells x grid_cells`` equal cells (``default`` when
+    neither is given; with ``pairs``, also ``(rows, cols)``), or cells of a fixed edge ``cell_m`` in
+    metres. Returns ``(cells, None)`` (a square grid as one number) or ``(None, cell_m)``.
+
+    Raises GridSpecError naming the field: the pair given together, a grid_cells that is not a positive
+    whole number (``10.0`` is 10), a cell_m that is not a positive finite number (booleans and strings
+    are neither)."""
+    if cell_m is not None:
+        if grid_cells is not None:  # one would be dropped without a word (the reader refuses the pair)
+            raise GridSpecError("cell_m", f"give grid_cells or cell_m, not both (got {grid_cells!r} and "
+                                          f"{cell_m!r})")
+        if (isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.integer, np.floating))
+                or not math.isfinite(cell_m) or cell_m <= 0):
+            raise GridSpecError("cell_m", f"must be a positive number of metres, got {cell_m!r}")
+        return None, float(cell_m)
+    cells = default if grid_cells is None else grid_cells
+    if pairs:
+        rows, cols = grid_shape(cells, name="grid_cells")
+        return (rows if rows == cols else (rows, cols)), None
+    n = _count(cells)
+    if n is None:
+        raise GridSpecError("grid_cells", f"must be a positive integer, got {cells!r}")
+    return n, None
 
 
 @dataclass(frozen=True)
@@ -46,10 +96,10 @@ class SearchGrid:
     @classmethod
     def of_cell_size(cls, window, cell_m: float) -> "SearchGrid":
         """Cells of a fixed edge ``cell_m``: ``round(height / cell_m)`` rows x ``round(width /
-        cell_m)`` columns. Raises ValueError unless both edges are whole multiples of it."""
+        cell_m)`` columns. Raises ValueError unless ``cell_m`` is a positive number (GridSpecError) and both
+        edges are whole multiples of it."""
         x0, y0, x1, y1 = (float(v) for v in window)
-        if not (math.isfinite(cell_m) and cell_m > 0):
-            raise ValueError(f"cell_m must be a positive number, got {cell_m!r}")
+        _, cell_m = grid_spec(cell_m=cell_m)
         rows, cols = round((y1 - y0) / cell_m), round((x1 - x0) / cell_m)
         for edge, n in ((y1 - y0, rows), (x1 - x0, cols)):
             if n < 1 or abs(edge - n * cell_m) > 1e-6 * max(1.0, edge):

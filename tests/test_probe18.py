@@ -35,11 +35,11 @@ def test_dataset_writer_refuses_a_grid_its_reader_refuses_and_writes_cell_m(tmp_
 
     for i, bad in enumerate([0, 2.7, True, "10"]):
         # 0 wrote "grid_cells": 0 (Dataset then refused it), 2.7 wrote 2, True wrote 1
-        with pytest.raises(ValueError, match="grid_cells must be a positive integer"):
+        with pytest.raises(ValueError, match="grid_cells: must be a positive integer"):
             DatasetWriter(tmp_path / f"g{i}", grid_cells=bad)
         assert not (tmp_path / f"g{i}").exists()
     for i, bad in enumerate([0, -50, float("nan"), "50"]):
-        with pytest.raises(ValueError, match="cell_m must be a positive number"):
+        with pytest.raises(ValueError, match="cell_m: must be a positive number"):
             DatasetWriter(tmp_path / f"c{i}", cell_m=bad)
     # the pair the reader refuses (grid_cells was dropped without a word), and a whole float as the reader reads it
     with pytest.raises(ValueError, match="not both"):
@@ -118,7 +118,7 @@ def test_localize_cuts_the_window_into_cells_of_cell_m(tmp_path):
         bc.localize(ds.load_query(s), m, cell_m=70)
     with pytest.raises(ValueError, match="cell_m 0.1 cuts the window .* finer than the map's 0.5 m pixels"):
         bc.localize(ds.load_query(s), m, cell_m=0.1)
-    with pytest.raises(ValueError, match="cell_m must be a positive number"):
+    with pytest.raises(ValueError, match="cell_m: must be a positive number"):
         bc.localize(ds.load_query(s), m, cell_m="50")
 
 
