@@ -574,6 +574,24 @@ class Dataset:
                      else dict(file=self.path(sample.map).with_suffix(".json"), key="bounds"))
             raise DatasetError(f"{e} (dataset.json cell_m)", **where) from None
 
+    def grid_record(self, ids: Sequence[str] | None = None) -> dict:
+        """What top-1x1 / top-3x3 are measured on, as metrics.json's ``grid`` records it: ``{"grid_cells": n}``
+        or ``{"cell_m": x}``, and ``cell_edge_m``, ``[shortest, longest]`` cell edge over the samples
+        ``ids`` (default all; a grid_cells cell is as large as its window allows: the paper's are 50 m).
+        ``cell_edge_m`` is None when no sample's window can be read (a map missing)."""
+        if self.header.cell_m is not None:
+            return {"cell_m": self.header.cell_m, "cell_edge_m": [self.header.cell_m] * 2}
+        n = self.header.grid_cells
+        lo, hi = math.inf, 0.0
+        for s in (self.samples if ids is None else (self._by_id[i] for i in ids if i in self._by_id)):
+            try:
+                b = self.window_bounds(s)
+            except InputError:  # named where the sample is localized; here it only has no cell size
+                continue
+            edges = ((b[2] - b[0]) / n, (b[3] - b[1]) / n)
+            lo, hi = min(lo, *edges), max(hi, *edges)
+        return {"grid_cells": n, "cell_edge_m": [lo, hi] if hi > 0 else None}
+
     def _check_cell_size(self, sample: Sample, bounds) -> None:
         """Cells at least one map pixel wide: finer cells mean nothing, and the per-cell arrays
         (rows x cols scores) would grow without bound (grid_cells 100000: 74.5 GiB per sample)."""

@@ -61,7 +61,8 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
         lines += [f"Cells of {grid['cell_m']:g} m (dataset.json cell_m); the paper's are 50 m (10 x 10 on a 500 m "
                   "window).", ""]
     elif grid.get("grid_cells") is not None:
-        lines += [f"Each window cut into {grid['grid_cells']} x {grid['grid_cells']} cells (dataset.json grid_cells); "
+        n = grid["grid_cells"]
+        lines += [f"Each window cut into {n} x {n} cells{_edges(grid)} (dataset.json grid_cells); "
                   "the paper's: 10 x 10 cells of 50 m on a 500 m window.", ""]
     lines += ["| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
               f"| top-1x1 | {pct(o['top1x1'])} | {PAPER['top1x1']} | {PAPER['top1x1_gt']} |",
@@ -149,9 +150,48 @@ def _integrity_lines(metrics: Mapping, pictures: Sequence[str] = ()) -> list[str
 def write_report(path: str | Path, metrics: Mapping, *, config: Mapping, label: str, dataset: str,
                  pictures: Sequence[str] = ()) -> Path:
     path = Path(path)
+    metrics = {**metrics, "grid": run_grid(metrics, dataset)}  # the cells' size, beside the paper's 50 m
     path.write_text(render_report(metrics, config=config, label=label, dataset=dataset,
                                   pictures=pictures), encoding="utf-8")
     return path
+
+
+def run_grid(metrics: Mapping, dataset: str | Path | None) -> dict:
+    """metrics.json's ``grid`` with its cells' size (``cell_edge_m``, :meth:`Dataset.grid_record`): as
+    recorded, or, for a ``grid_cells`` grid recorded without it, read from ``dataset`` (every sample's
+    window) when its dataset.json still cuts the windows as the run recorded (it may have changed
+    since, or be gone: then the grid as recorded, without a size)."""
+    grid = dict(metrics.get("grid") or {})
+    if grid.get("cell_m") is not None:
+        grid.setdefault("cell_edge_m", [grid["cell_m"]] * 2)
+    if grid.get("grid_cells") is None or grid.get("cell_edge_m") is not None or not dataset:
+        return grid
+    from .dataset import Dataset
+
+    try:
+        record = Dataset(dataset).grid_record()
+    except (OSError, ValueError):  # InputError is a ValueError: no dataset there now
+        return grid
+    return record if record.get("grid_cells") == grid["grid_cells"] else grid
+
+
+def _edges(grid: Mapping) -> str:
+    """`` of 50 m`` (or `` of 20-30 m``, the windows' or the axes' cells differing): a grid's cell edges."""
+    edge = grid.get("cell_edge_m")
+    if not edge:
+        return ""
+    lo, hi = (f"{v:.4g}" for v in edge)
+    return f" of {lo} m" if lo == hi else f" of {lo}-{hi} m"
+
+
+def grid_text(grid: Mapping) -> str | None:
+    """A run's grid in words (``10 x 10 cells of 50 m (grid_cells)``, ``cells of 100 m (cell_m)``), or
+    None when its metrics.json does not record it."""
+    if grid.get("cell_m") is not None:
+        return f"cells of {grid['cell_m']:g} m (cell_m)"
+    if grid.get("grid_cells") is not None:
+        return f"{grid['grid_cells']} x {grid['grid_cells']} cells{_edges(grid)} (grid_cells)"
+    return None
 
 
 def _frames_used(metrics: dict, config: dict) -> str:
@@ -245,7 +285,8 @@ def _check_metrics(m: dict, path: Path) -> None:
 def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     """What makes the rows of :func:`compare_table` not a paired comparison: runs of different
     datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``); and
-    runs whose p_2m is not calibrated (metrics.json's ``p_2m_uncalibrated``)."""
+    runs on different grids (metrics.json's ``grid``, cells of another size); and runs whose p_2m is not
+    calibrated (metrics.json's ``p_2m_uncalibrated``)."""
     # by position, not by name: two runs of one name (runs/a/fast, runs/b/fast) were one entry, and a
     # --limit run beside a full one went without the note
     by_ds: dict[str, list[tuple[str, object, object]]] = {}
@@ -264,6 +305,14 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
             parts = "; ".join(f"{n}: {'all' if v is None else f'limit {v}'}" for n, v, _ in named)
             notes.append(f"the runs of {ds} cover different samples ({parts}): their rows are not a paired "
                          f"comparison")
+    # top-1x1 / top-3x3 of 10 x 10 cells of 50 m beside cells of 100 m (or of 20 m) were set side by side
+    # without a word: a grid_cells run beside a cell_m one, or runs of windows of different sizes
+    grids = [(name, grid_text(run_grid(m, rec.get("dataset")))) for name, m, rec in runs]
+    known = [(name, text) for name, text in grids if text is not None]
+    if len({text for _, text in known}) > 1:
+        parts = "; ".join(f"{name}: {text}" for name, text in known)
+        notes.append(f"the runs' top-1x1 / top-3x3 are measured on different grids ({parts}): those columns are "
+                     f"not comparable")
     raw = [name for name, m, _ in runs if m.get("p_2m_uncalibrated")]
     if raw:  # their ECE and coverage describe a score the p_2m tables were not fitted for
         notes.append(f"the p_2m of {', '.join(raw)} is not calibrated (its aligner lacks the evidence the tables "

@@ -165,7 +165,7 @@ def test_the_report_names_the_grid_its_top1_is_measured_on(tmp_path):
     run = bc.evaluate(root, tmp_path / "r", plots=False)
     assert run.metrics["grid"] == {"grid_cells": 10}
     text = (tmp_path / "r" / "report.md").read_text()
-    assert "Each window cut into 10 x 10 cells (dataset.json grid_cells)" in text
+    assert "Each window cut into 10 x 10 cells of 20-30 m (dataset.json grid_cells)" in text  # 200 m and 300 m x 200 m
     head = json.loads((root / "dataset.json").read_text())
     del head["grid_cells"]
     head["cell_m"] = 100  # the 300 m x 200 m map: 2 x 3 cells, set beside the paper's 50 m ones without a word

@@ -68,3 +68,62 @@ def test_a_whole_float_grid_is_a_grid_everywhere():
     assert r.retrieval.cell_scores.shape == (4, 4)
     with pytest.raises(ValueError, match=r"^cells: must be a positive integer or \(rows, cols\), got 0$"):
         SearchGrid((0, 0, 100, 100), 0)
+
+
+# --- report.md and eval-compare say which cells top-1x1 is measured on ------------------------------
+def _one_window_each(root, window):
+    """_hand_made's two samples, both searched in ``window`` (None: the whole 300 m x 200 m map)."""
+    lines = [json.loads(t) for t in (root / "samples.jsonl").read_text().splitlines()]
+    for ln in lines:
+        ln.pop("window", None)
+        if window is not None:
+            ln["window"] = window
+    (root / "samples.jsonl").write_text("".join(json.dumps(ln) + "\n" for ln in lines))
+
+
+def test_the_report_gives_the_size_of_grid_cells_cells(tmp_path):
+    import bevclassic as bc
+
+    root = tmp_path / "d"
+    _hand_made(root)
+    _one_window_each(root, [1000, 2000, 1200, 2200])
+    bc.evaluate(root, tmp_path / "r", plots=False)
+    # "Each window cut into 10 x 10 cells (dataset.json grid_cells)": the paper's 50 m cells beside cells
+    # of a size the report did not give
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "Each window cut into 10 x 10 cells of 20 m (dataset.json grid_cells)" in text
+    _one_window_each(root, None)  # 30 m x 20 m cells of the whole map
+    bc.evaluate(root, tmp_path / "r2", plots=False)
+    assert "10 x 10 cells of 20-30 m (dataset.json grid_cells)" in (tmp_path / "r2" / "report.md").read_text()
+
+
+def test_eval_compare_says_the_runs_grids_differ(tmp_path, capsys):
+    import bevclassic as bc
+    from bevclassic.cli import main
+
+    for name, window in (("d20", [1000, 2000, 1200, 2200]), ("d10", [1000, 2000, 1100, 2100])):
+        _hand_made(tmp_path / name)
+        _one_window_each(tmp_path / name, window)
+        bc.evaluate(tmp_path / name, tmp_path / f"r{name}", plots=False)
+    head = json.loads((tmp_path / "d10" / "dataset.json").read_text())
+    del head["grid_cells"]
+    (tmp_path / "dm").mkdir()
+    _hand_made(tmp_path / "dm" / "d")
+    (tmp_path / "dm" / "d" / "dataset.json").write_text(json.dumps(head | {"cell_m": 50}))
+    _one_window_each(tmp_path / "dm" / "d", [1000, 2000, 1200, 2200])
+    bc.evaluate(tmp_path / "dm" / "d", tmp_path / "rm", plots=False)
+    # the same grid_cells on windows of 200 m and 100 m: cells of 20 m and 10 m side by side, no word
+    assert main(["eval-compare", str(tmp_path / "rd20"), str(tmp_path / "rd10")]) == 0
+    err = capsys.readouterr().err
+    assert ("note: the runs' top-1x1 / top-3x3 are measured on different grids (rd20: 10 x 10 cells of 20 m "
+            "(grid_cells); rd10: 10 x 10 cells of 10 m (grid_cells)): those columns are not comparable") in err
+    # grid_cells beside cell_m
+    assert main(["eval-compare", str(tmp_path / "rd20"), str(tmp_path / "rm"), "--out", str(tmp_path / "t.md")]) == 0
+    assert "(rd20: 10 x 10 cells of 20 m (grid_cells); rm: cells of 50 m (cell_m))" in capsys.readouterr().err
+    assert "rm: cells of 50 m (cell_m)" in (tmp_path / "t.md").read_text()
+    # one grid twice: no grid note
+    import shutil
+
+    shutil.copytree(tmp_path / "rd20", tmp_path / "again")
+    assert main(["eval-compare", str(tmp_path / "rd20"), str(tmp_path / "again")]) == 0
+    assert "different grids" not in capsys.readouterr().err
