@@ -127,3 +127,76 @@ def test_eval_compare_says_the_runs_grids_differ(tmp_path, capsys):
     shutil.copytree(tmp_path / "rd20", tmp_path / "again")
     assert main(["eval-compare", str(tmp_path / "rd20"), str(tmp_path / "again")]) == 0
     assert "different grids" not in capsys.readouterr().err
+
+
+# --- --json: every exit prints one JSON object on stdout -------------------------------------------
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "D", "--out", "R", "--json", "--workers", "two"], "argument --workers: invalid int value: 'two'"),
+    (["validate", "D", "--json", "--nope"], "unrecognized arguments: --nope"),
+    (["eval", "D", "--js", "--limit"], "argument --limit: expected one argument"),  # argparse's --json prefix
+    (["eval", "--json"], "the following arguments are required: dataset, --out"),
+])
+def test_json_usage_errors_print_one_object(tmp_path, capsys, argv, message):
+    """argparse's usage errors printed the usage and message on stderr and nothing on stdout: a script
+    reading eval --json's stdout got an empty string to parse."""
+    from bevclassic.cli import main
+
+    argv = [str(tmp_path / a) if a in ("D", "R") else a for a in argv]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {"error": message, "exit_code": 2}
+    assert f": error: {message}" in err and err.startswith("usage: bevclassic ")  # argparse's own lines kept
+    with pytest.raises(SystemExit):
+        main([a for a in argv if a not in ("--json", "--js")])
+    assert capsys.readouterr().out == ""  # without --json, stdout stays empty
+
+
+@pytest.mark.parametrize("stop, code, message", [
+    ("ctrl-c", 130, "interrupted"),
+    ("sigterm", 143, "terminated (SIGTERM); finished work is kept"),
+])
+def test_json_interrupted_eval_prints_one_object_and_keeps_its_lines(tmp_path, capsys, monkeypatch, stop,
+                                                                      code, message):
+    import os
+    import signal
+
+    from bevclassic.cli import main
+    from bevclassic.localizer import Localizer
+
+    _hand_made(tmp_path / "d")
+    real, calls = Localizer.localize, []
+
+    def second_call_stops(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            if stop == "ctrl-c":
+                raise KeyboardInterrupt
+            os.kill(os.getpid(), signal.SIGTERM)  # the command's handler raises where Python runs next
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Localizer, "localize", second_call_stops)
+    assert main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--json", "--quiet"]) == code
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {"error": message, "exit_code": code}  # one object, nothing else on stdout
+    assert f"bevclassic eval: {message}" in err
+    lines = (tmp_path / "r" / "predictions.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["ok"]  # the sample finished before the stop is kept
+
+
+def test_json_on_a_defect_prints_an_object_beside_the_traceback(tmp_path, capsys, monkeypatch):
+    """A defect's traceback stays on stderr (exit 1), and a script reading --json's stdout gets an object."""
+    import bevclassic.evaluation
+    from bevclassic.cli import main
+
+    _hand_made(tmp_path / "d")
+
+    def broken(*a, **k):
+        raise ZeroDivisionError("a defect")
+
+    monkeypatch.setattr(bevclassic.evaluation, "evaluate", broken)
+    with pytest.raises(ZeroDivisionError):
+        main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--json", "--quiet"])
+    assert json.loads(capsys.readouterr().out) == {"error": "internal error: ZeroDivisionError: a defect",
+                                                   "exit_code": 1}

@@ -5,7 +5,9 @@ The library never prints; this package does, to stdout for results and stderr
 for errors and progress. Exit codes: 0 ok, 1 failed (bad data, failed checks, a file
 that cannot be written), 2 usage error, 130 interrupted, 143 terminated (SIGTERM).
 Whatever the command: no traceback for a closed output pipe (``| head``), a SIGTERM
-stops the command like Ctrl-C does (its ``finally`` blocks run, pool workers stop).
+stops the command like Ctrl-C does (its ``finally`` blocks run, pool workers stop). With
+``--json`` every exit that is not the command's own result (a usage error, Ctrl-C, SIGTERM, a
+failure, a defect's traceback) prints one ``{"error": ..., "exit_code": ...}`` object on stdout.
 """
 from __future__ import annotations
 
@@ -77,8 +79,42 @@ def _available() -> dict[str, tuple[str, str]]:
     return {k: v for k, v in SUBCOMMANDS.items() if importlib.util.find_spec(v[0]) is not None}
 
 
+class UsageExit(SystemExit):
+    """An argparse usage error (exit 2, as argparse exits), carrying its message for ``--json``."""
+
+    def __init__(self, message: str):
+        super().__init__(2)
+        self.message = message
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, whose usage error keeps its message (for the ``--json`` object); what it
+    prints and its exit code are argparse's own."""
+
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise UsageExit(message)
+
+
+class _JsonProbe(argparse.ArgumentParser):
+    def error(self, message):
+        raise ValueError(message)
+
+
+def _asks_json(argv: list[str]) -> bool:
+    """Whether ``argv`` gives ``--json`` (or a prefix of it, as argparse reads one) before its arguments
+    could be parsed: a usage error's JSON object then goes to stdout too."""
+    probe = _JsonProbe(add_help=False)
+    probe.add_argument("--json", action="store_true")
+    try:
+        return probe.parse_known_args(argv)[0].json
+    except ValueError:  # --json=1 and the like: argparse refuses them as the command's parser will
+        return any(a.startswith("--json") for a in argv)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="bevclassic",
         description="Classical BEV map matching: re-localize a vehicle on a known map without GNSS.")
     p.add_argument("--version", action="version", version=f"bevclassic {__version__}")
@@ -126,18 +162,35 @@ def failed(args, message: str, code: int) -> int:
     (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way)."""
     print(f"bevclassic {args.command}: error: {message}", file=sys.stderr)
     if getattr(args, "json", False):
-        import json
-
-        print(json.dumps({"error": message, "exit_code": code}))
+        _json_error(message, code)
     return code
+
+
+def _json_error(message: str, code: int) -> None:
+    """The ``--json`` object of an exit that is not the command's own result, after whatever the
+    command already wrote to stdout (flushed first: nothing written is lost or reordered)."""
+    import json
+
+    try:
+        sys.stdout.flush()
+        print(json.dumps({"error": message, "exit_code": code}), flush=True)
+    except (BrokenPipeError, ValueError):  # no reader (| head), or stdout closed: nobody to tell
+        _silence_stdout()
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageExit as e:  # argparse's usage line and message were printed, and its exit code stays
+        if _asks_json(argv):
+            _json_error(e.message, e.code)
+        raise
     if not getattr(args, "command", None):
         parser.print_help(sys.stderr)
+        if _asks_json(argv):
+            _json_error("no command given", 2)
         return 2
     module = importlib.import_module(args._module)
     previous = None
@@ -162,10 +215,18 @@ def main(argv: list[str] | None = None) -> int:
                             f"(finished files are kept)", 1)
     except KeyboardInterrupt:
         print(f"bevclassic {args.command}: interrupted", file=sys.stderr)
+        if getattr(args, "json", False):
+            _json_error("interrupted", 130)
         return 130
     except Terminated:
         print(f"bevclassic {args.command}: terminated (SIGTERM); finished work is kept", file=sys.stderr)
+        if getattr(args, "json", False):
+            _json_error("terminated (SIGTERM); finished work is kept", 143)
         return 143
+    except Exception as e:  # a defect: its traceback on stderr as before, and a script reading stdout an object
+        if getattr(args, "json", False):
+            _json_error(f"internal error: {type(e).__name__}: {e}", 1)
+        raise
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
