@@ -200,3 +200,29 @@ def test_json_on_a_defect_prints_an_object_beside_the_traceback(tmp_path, capsys
         main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--json", "--quiet"])
     assert json.loads(capsys.readouterr().out) == {"error": "internal error: ZeroDivisionError: a defect",
                                                    "exit_code": 1}
+
+
+# --- demo builds its localizer once --------------------------------------------------------------
+def test_demo_builds_its_localizer_once(tmp_path, monkeypatch):
+    """The demo built one Localizer to check the preset and another for the bundle (each building every
+    stage); now the checked one is passed through (to evaluate, which takes one, and to the bundle)."""
+    import inspect
+
+    from bevclassic.cli import main
+    from bevclassic.localizer import Localizer
+
+    real, built_by_demo = Localizer.__init__, []
+
+    def counting(self, *a, **k):
+        caller = inspect.stack(context=0)[1].filename
+        if caller.endswith("demo.py"):
+            built_by_demo.append(caller)
+        real(self, *a, **k)
+
+    monkeypatch.setattr(Localizer, "__init__", counting)
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--samples", "2", "--workers", "1", "-q"]) == 0
+    assert len(built_by_demo) == 1
+    bundle = json.loads((out / "localize" / "bundle.json").read_text())
+    run = json.loads((out / "eval" / "config.json").read_text())
+    assert bundle["config"]["localizer"] == run["localizer"]  # the one config, in both

@@ -61,7 +61,7 @@ def run(args) -> int:
 
     try:  # before any work: a misspelt preset failed after the town was built (or --fresh had deleted it)
         label, config = resolve(args.preset)
-        Localizer(config)
+        localizer = Localizer(config)  # its stages, built once: the evaluation's config and the bundle's localizer
     except ConfigError as e:
         print(f"bevclassic demo: error: {e}", file=sys.stderr)
         return 2
@@ -93,14 +93,13 @@ def run(args) -> int:
     # one demo per --out: a second one deleted the first's eval/ (its run.lock with it) and data/ under it,
     # and the first failed with "eval/predictions.jsonl: file not found"
     with FolderLock(out, name=DEMO_LOCK):
-        return _run(args, out, mine, label, config)
+        return _run(args, out, mine, label, config, localizer)
 
 
-def _run(args, out: Path, mine: list[Path], label: str, config: dict) -> int:
+def _run(args, out: Path, mine: list[Path], label: str, config: dict, localizer) -> int:
     from ..dataset import Dataset
     from ..debug import write_bundle
     from ..evaluation import evaluate, run_summary
-    from ..localizer import Localizer
     from .eval import print_table
 
     if args.fresh:
@@ -130,7 +129,7 @@ def _run(args, out: Path, mine: list[Path], label: str, config: dict) -> int:
             print(f"{pred.id}: {what} ({pred.time_s:.2f} s)", file=sys.stderr)
 
     try:
-        run_ = evaluate(data, out / "eval", config, label=label, workers=args.workers,
+        run_ = evaluate(data, out / "eval", localizer, label=label, workers=args.workers,
                         on_start=lambda todo, done: bar.setdefault(
                             "b", tqdm(total=todo, unit="sample", desc="localizing", file=sys.stderr,
                                       disable=args.quiet or args.verbose)),
@@ -141,7 +140,7 @@ def _run(args, out: Path, mine: list[Path], label: str, config: dict) -> int:
             bar["b"].close()
     ds = Dataset(data)
     first = ds.samples[0].id
-    bundle = write_bundle(ds, first, Localizer(config), out / "localize",
+    bundle = write_bundle(ds, first, localizer, out / "localize",
                           config_record={"preset": label, "localizer": config})
     print()
     print(f"results ({time.perf_counter() - t0:.0f} s):")
