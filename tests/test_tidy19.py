@@ -226,3 +226,33 @@ def test_demo_builds_its_localizer_once(tmp_path, monkeypatch):
     bundle = json.loads((out / "localize" / "bundle.json").read_text())
     run = json.loads((out / "eval" / "config.json").read_text())
     assert bundle["config"]["localizer"] == run["localizer"]  # the one config, in both
+
+
+# --- save_model: a temp name of its own -----------------------------------------------------------
+def test_save_model_writes_through_a_temp_name_of_its_own(tmp_path, monkeypatch):
+    """save_model wrote MODEL.tmp and moved it into place: a file of that name (another training's temp
+    file into the same --out, or the user's) was overwritten and moved, and a failed write left it."""
+    torch = pytest.importorskip("torch")
+    from pathlib import Path
+
+    from bevclassic.learned.nets import CrossAttentionRetriever, ModelConfig, load_model, save_model
+    from bevclassic.raster import CLASSES
+
+    small = ModelConfig(backbone="tiny", resolution=4.0, query_size_m=40.0, dim=32, heads=8, cells=4,
+                        tiny_channels=16)
+    path = tmp_path / "m.pt"
+    (tmp_path / "m.pt.tmp").write_bytes(b"not ours")
+    save_model(path, CrossAttentionRetriever(small, CLASSES), meta={"n": 1})
+    assert load_model(path).meta == {"n": 1}
+    assert (tmp_path / "m.pt.tmp").read_bytes() == b"not ours"
+    before = path.read_bytes()
+
+    def half_then_full_disk(obj, f, *a, **k):  # part of the file, then the disk is full
+        (open(f, "wb") if isinstance(f, (str, Path)) else f).write(b"half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", half_then_full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        save_model(path, CrossAttentionRetriever(small, CLASSES), meta={"n": 2})
+    assert path.read_bytes() == before  # the earlier model stays whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt", "m.pt.tmp"]  # no half-written temp left

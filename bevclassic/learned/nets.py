@@ -356,13 +356,18 @@ def count_parameters(model) -> tuple[int, int]:
 
 def save_model(path, model: CrossAttentionRetriever, *, meta: dict | None = None) -> None:
     """Write a model file (atomically): :func:`model_to_checkpoint` via ``torch.save``."""
+    import io
     from pathlib import Path
+
+    from .._io import atomic_write_bytes
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(model_to_checkpoint(model, extra=meta), tmp)
-    tmp.replace(path)
+    # through a temp file of a unique name beside it (the fixed MODEL.tmp was shared by two trainings into
+    # one --out, and replaced a file of that name that was not ours); a failed write leaves no temp file
+    buf = io.BytesIO()
+    torch.save(model_to_checkpoint(model, extra=meta), buf)
+    atomic_write_bytes(path, buf.getbuffer())
 
 
 def load_model(path, *, backbone_weights: str = "", device: str = "cpu") -> CrossAttentionRetriever:
