@@ -20,6 +20,7 @@ sample's ground-truth pose.
 """
 from __future__ import annotations
 
+import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -197,6 +198,21 @@ class LocalizationResult:
     p_2m: float = 0.0
     hypotheses: tuple[Hypothesis, ...] = ()
     latest: BEVRaster | None = None
+
+    def __repr__(self) -> str:
+        # the default printed every field in a notebook: the retrieval's cell scores and debug arrays,
+        # the aligned candidates' debug, the query raster (17 KB); the big fields go by their sizes
+        pose = "None" if self.pose is None else (f"({self.pose.x:.2f}, {self.pose.y:.2f}, "
+                                                 f"yaw {math.degrees(self.pose.yaw):.1f} deg)")
+        scores = getattr(self.retrieval, "cell_scores", None)
+        cells = "x".join(str(v) for v in getattr(scores, "shape", ())) or "no"
+        query = "None" if self.query is None else "x".join(str(v) for v in self.query.layers.shape)
+        return (f"LocalizationResult(ok={self.ok}, pose={pose}, p_2m={self.p_2m:.3f}, "
+                f"confidence={self.confidence:.3f}, cell={self.cell}"
+                + (f", reason={self.reason!r}" if self.reason else "")
+                + f", retrieval: {len(self.retrieval.candidates)} candidates on {cells} cells, "
+                  f"{len(self.aligned)} aligned, {len(self.hypotheses)} hypotheses, query {query}, "
+                  f"frames_used={self.frames_used}, {1000.0 * self.timings.get('total', 0.0):.0f} ms)")
 
     @property
     def alignment(self) -> Alignment | None:

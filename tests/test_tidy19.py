@@ -256,3 +256,25 @@ def test_save_model_writes_through_a_temp_name_of_its_own(tmp_path, monkeypatch)
         save_model(path, CrossAttentionRetriever(small, CLASSES), meta={"n": 2})
     assert path.read_bytes() == before  # the earlier model stays whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt", "m.pt.tmp"]  # no half-written temp left
+
+
+def test_localization_result_repr_is_short_and_says_the_answer(tmp_path):
+    """A notebook printing a result got every field (the retrieval's cell scores and debug arrays, the
+    query raster: ~17 KB); the repr gives the answer and the big fields' sizes."""
+    import bevclassic as bc
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=3, samples=1, level="clean")
+    ds = Dataset(tmp_path / "d")
+    sample = next(iter(ds))
+    res = Localizer(resolve("fast")[1]).localize_sample(ds, sample)
+    text = repr(res)
+    assert len(text) < 400, text
+    assert text.startswith(f"LocalizationResult(ok={res.ok}, pose=({res.pose.x:.2f}, {res.pose.y:.2f}, ")
+    assert f"p_2m={res.p_2m:.3f}" in text and f"cell={res.cell}" in text
+    rows, cols = res.retrieval.cell_scores.shape
+    assert f"on {rows}x{cols} cells" in text and f"{len(res.aligned)} aligned" in text
+    assert "x".join(map(str, res.query.layers.shape)) in text
