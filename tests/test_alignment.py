@@ -549,6 +549,33 @@ def test_corridor_search_takes_back_a_slid_answer(tmp_path):
     assert "corridor" not in sure.alignment.debug
 
 
+def test_corridor_search_turns_a_flipped_answer_round_across_the_road(tmp_path):
+    """Tuning seed 2, sample 4 of the clean level: the coarse pose is turned round (no heading seed near
+    the truth), and the block search ends 18 m along the road and 5 m across it, turned round (turned
+    round, the road matches with the vehicle on its far side: twice its offset from the road's
+    middle), unsure and scoring 0.77. The reverse heading searched on the road's own line (+-2 m)
+    misses the truth; the lines beside it (``corridor_turn_across_m``) find it."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=2, samples=5, level="clean")
+    ds = Dataset(tmp_path / "d")
+    sample = {s.id: s for s in ds}["synth2_00004"]
+    cfg = resolve("fast")[1]
+    on = Localizer(cfg).localize_sample(ds, sample)
+    line = Localizer(_with_aligner(cfg, corridor_turn_across_m=0.0)).localize_sample(ds, sample)
+    assert "corridor" in line.alignment.debug
+    assert line.pose.distance(sample.pose) > 10.0 and math.degrees(line.pose.yaw_error(sample.pose)) > 170.0
+    across = abs(-math.sin(sample.pose.yaw) * (line.pose.x - sample.pose.x)
+                 + math.cos(sample.pose.yaw) * (line.pose.y - sample.pose.y))
+    assert across > 3.0  # beyond the road line's +-2 m
+    corridor = on.alignment.debug["corridor"]
+    assert corridor["replaced"] and corridor["answer_score"] < 0.8  # below the gate's old 0.8
+    assert on.pose.distance(sample.pose) < 0.5 and math.degrees(on.pose.yaw_error(sample.pose)) < 0.5
+
+
 def test_corridor_search_with_every_variance_mode_and_one_level(tmp_path):
     """The centre variance belongs to one window, so the corridor's points are searched one at a time
     there (they crashed as one shared canvas); a one-level search has no last level to search the

@@ -38,7 +38,8 @@ parabolic fits.
 * Corridor: an unsure answer that matches well (level-0 confidence below ``corridor_below``,
   last-level score at least ``corridor_min_score``) is searched again at the last level along
   its road, +-``corridor_reach_m`` either way, at its heading and its reverse, on one canvas per
-  direction. A basin there that beats both the answer's score and the answer's basin re-scored
+  direction; the reverse also on lines beside the road's (``corridor_turn_across_m``), as a query
+  matched turned round lands on the road's far side. A basin there that beats both the answer's score and the answer's basin re-scored
   on that canvas by more than ``corridor_margin`` replaces it (as the block search refined it,
   when it did): for these answers the corridor margin stands in for ``seed_margin``. In a
   corridor the coarser levels lose the truth's basin to peaks slid along the road (level 0 ranks
@@ -391,7 +392,8 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
             and correlation_confidence(answer[3], second) < cfg.corridor_below):
         t_corr = time.process_time()
         corridor = _corridor_states(window, classes, weights, levels, region, _state_pose(answer), answer[0],
-                                    cfg.corridor_reach_m, CORRIDOR_STEP_M, CORRIDOR_RADIUS_M, cfg)
+                                    cfg.corridor_reach_m, CORRIDOR_STEP_M, CORRIDOR_RADIUS_M, cfg,
+                                    cfg.corridor_turn_across_m)
         # the answer's own basin on the corridor's canvas: the comparison is made on one canvas
         # (a basin re-searched on another canvas moves by ~0.01), and against the answer's own
         # score too, so only a clearly better basin elsewhere on the road replaces it
@@ -475,12 +477,16 @@ def _same_basin(st, other) -> bool:
 
 
 def _corridor_states(window, classes, weights, levels: list, region: SearchRegion, pose: Pose2D, yaw_deg: float,
-                     reach_m: float, step_m: float, radius_m: float, cfg) -> list:
+                     reach_m: float, step_m: float, radius_m: float, cfg, turn_across_m: float = 0.0) -> list:
     """The last level's placements along the road through ``pose`` (:func:`_corridor_line`), at
-    ``yaw_deg`` and its reverse: one state (yaw, xy, score, level-0 score 0, not the seed's) per point
+    ``yaw_deg`` and its reverse, the reverse also on parallel lines ``2 * radius_m`` apart covering
+    ``turn_across_m`` either way: one state (yaw, xy, score, level-0 score 0, not the seed's) per point
     inside the region with a finite score."""
     pts = _corridor_line(pose, reach_m, step_m)
-    runs = _last_level_from(window, classes, weights, levels, region, [(yaw_deg, pts), (yaw_deg + 180.0, pts)],
+    across = np.array([-math.sin(pose.yaw), math.cos(pose.yaw)])
+    n = max(0, math.ceil((turn_across_m - radius_m) / (2.0 * radius_m) - 1e-9))
+    turned = np.concatenate([pts + (2.0 * radius_m * k) * across[None] for k in range(-n, n + 1)])
+    runs = _last_level_from(window, classes, weights, levels, region, [(yaw_deg, pts), (yaw_deg + 180.0, turned)],
                             radius_m, cfg)
     return [(y, xy, sc, 0.0, False) for states in runs for y, xy, sc in states if np.isfinite(sc)]
 
@@ -709,14 +715,19 @@ class CorrelationAligner:
         #: coarser levels lose the truth's basin to slid peaks before the last level sees it
         corridor_reach_m: float = option(40.0, ge=0.0, le=200.0)
         #: ... only when the answer's level-0 confidence is below this
-        corridor_below: float = option(0.05, ge=0.0, le=1.0)
+        corridor_below: float = option(0.15, ge=0.0, le=1.0)
         #: ... and its last-level score at least this (a noisy query's 0.5 m score no longer
         #: tells the truth from the slide: eval/results/fine_notes.md)
-        corridor_min_score: float = option(0.8, ge=-1.0, le=1.0)
+        corridor_min_score: float = option(0.75, ge=-1.0, le=1.0)
         #: a basin on the road replaces the answer when it scores more than this above both the
         #: answer's score and the answer's basin re-scored on the corridor's canvas (for these
         #: unsure answers it stands in for ``seed_margin``)
         corridor_margin: float = option(0.005, ge=0.0, le=1.0)
+        #: ... and at its reverse heading on lines beside the road's too, covering this many metres
+        #: across either way (0 = the road's line only): a query matched turned round lands on the
+        #: road's far side, twice the vehicle's offset from the road's middle (4-6 m on the tuning
+        #: seeds' flips), beyond the points' +-CORRIDOR_RADIUS_M
+        corridor_turn_across_m: float = option(6.0, ge=0.0, le=20.0)
         #: ignore the candidate's heading seeds and sweep all headings
         ignore_seeds: bool = False
         #: headings correlated per FFT batch (memory vs overhead)
