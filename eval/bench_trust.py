@@ -47,6 +47,10 @@ SETS = {
     "synthetic noisy, 400 (140-149)": ("synth", "noisy", tuple(range(140, 150)), 40, "fast"),
     "synthetic clean, 400": ("synth", "clean", tuple(range(150, 160)), 40, "fast"),
     "real-map noisy, 120 (1002)": ("realmaps", "noisy", (1002,), 30, "fast"),
+    # fresh seeds (session 19), looked at first by bench_fine with the corridor searched across the road (fine.md)
+    "synthetic noisy, 400 (160-169)": ("synth", "noisy", tuple(range(160, 170)), 40, "fast"),
+    "synthetic clean, 400 (170-179)": ("synth", "clean", tuple(range(170, 180)), 40, "fast"),
+    "real-map noisy, 120 (1003)": ("realmaps", "noisy", (1003,), 30, "fast"),
 }
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 
