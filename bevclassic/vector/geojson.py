@@ -31,7 +31,7 @@ from typing import Mapping
 
 from ..errors import InputError
 from ..raster import CLASSES
-from ._json import load_json
+from ._json import finite_number, load_json
 from .model import VectorMap, make_area, make_line
 
 __all__ = ["read_geojson", "DEFAULT_CLASS_MAP"]
@@ -90,10 +90,8 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         raise InputError(f"unsupported GeoJSON type {d['type']!r}", file=path, key="type")
 
     items = _collections_opened(items, path)
-    project, how = _projector(d, items, path, wgs84)
-    repairs: list[str] = []
-    features = []
     skipped: dict[str, int] = {}
+    drawn = []
     for key, feat, gkey in items:  # gkey: where the feature's geometry is in the file ("" for a bare one)
         if not isinstance(feat, Mapping) or not isinstance(feat.get("geometry"), Mapping):
             raise InputError("a Feature needs a geometry object", file=path, key=_at(gkey, "") or "geometry")
@@ -101,7 +99,6 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         if not isinstance(props, Mapping):
             raise InputError(f"must be an object (or null), got {type(props).__name__}", file=path,
                              key=f"{key}.properties")
-        fid = _feature_id(feat, key)
         raw = props.get(class_property)
         if isinstance(raw, (list, dict)):
             raise InputError(f"must be a class name, got {raw!r:.60}", file=path,
@@ -113,16 +110,25 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                                  "(pass default_class)", file=path, key=f"{key}.properties")
             skipped[str(raw)] = skipped.get(str(raw), 0) + 1
             continue
-        geom = feat["geometry"]
-        gtype = geom.get("type")
-        coords = geom.get("coordinates")
+        gtype = feat["geometry"].get("type")
         if gtype not in _GEOMETRIES:
             skipped[f"{gtype} geometry"] = skipped.get(f"{gtype} geometry", 0) + 1
             continue
+        drawn.append((key, feat, gkey, cls, props))
+    # only what is drawn decides degrees or metres and the projection: a skipped layer (buildings of the
+    # next town, a POI at 0, 0) moved the UTM zone, or read a lon/lat map as metres (0 m x 0 m)
+    project, how = _projector(d, drawn, path, wgs84)
+    repairs: list[str] = []
+    features = []
+    for key, feat, gkey, cls, props in drawn:
+        fid = _feature_id(feat, key)
+        geom = feat["geometry"]
+        gtype = geom.get("type")
+        coords = geom.get("coordinates")
         if not isinstance(coords, list) or not coords:
             raise InputError("empty geometry", file=path, key=_at(gkey, "coordinates"))
         if project is not None:
-            coords = project(coords)
+            coords = project(coords, _at(gkey, "coordinates"))
         if gtype in ("Polygon", "MultiPolygon"):
             polys = [coords] if gtype == "Polygon" else coords
             for j, rings in enumerate(polys):
@@ -185,16 +191,19 @@ def _collections_opened(items, path: Path) -> list:
 
 
 def _all_points(items) -> list:
+    """The [x, y] positions of the features' geometries, those of numbers only (a bad one is named when
+    projected, or by the polygon and line checks of :mod:`.model` in a file of metres)."""
     pts = []
 
     def collect(c):
-        if c and isinstance(c[0], (int, float)) and not isinstance(c[0], bool):
-            pts.append(c[:2])
+        if c and not isinstance(c[0], list):
+            if len(c) >= 2 and all(finite_number(v) for v in c[:2]):
+                pts.append(c[:2])
         else:
             for x in c:
                 if isinstance(x, list):
                     collect(x)
-    for _, feat, _ in items:
+    for _, feat, *_ in items:
         g = feat.get("geometry") if isinstance(feat, Mapping) else None
         if isinstance(g, Mapping) and isinstance(g.get("coordinates"), list):
             collect(g["coordinates"])
@@ -252,7 +261,7 @@ def _projector(d, items, path, wgs84):
             unit = crs.axis_info[0]
             f = unit.unit_conversion_factor
             if abs(f - 1.0) > 1e-12:  # a State Plane zone in US survey feet
-                return _nested(lambda c: [float(v) * f for v in c[:2]], f"x{f:.10g}", None), (
+                return _nested(lambda c: [float(v) * f for v in c[:2]], f"x{f:.10g}", None, path), (
                     f"crs {crs_name}: coordinates in {unit.unit_name} scaled to metres "
                     f"(x {unit.unit_conversion_factor:.10g})")
             wgs84, how = False, f"crs {crs_name}: coordinates read as metres as given"
@@ -271,16 +280,21 @@ def _projector(d, items, path, wgs84):
     proj = projection_for(a[:, 1], a[:, 0])
     # one vectorized pyproj call for every point of the file, looked up per vertex
     table = dict(zip(map(tuple, np.asarray(pts, float)[:, :2].tolist()), proj.forward(a[:, 1], a[:, 0]).tolist()))
-    return _nested(lambda c: table[(float(c[0]), float(c[1]))], proj.name, proj), how
+    return _nested(lambda c: table[(float(c[0]), float(c[1]))], proj.name, proj, path), how
 
 
-def _nested(point, name: str, projection):
-    """A projector of GeoJSON's nested coordinate lists: ``point(position) -> [x, y]`` applied to every
-    position, with its ``name`` and ``projection`` (None: no geodetic projection) for the map's frame."""
-    def project(c):
-        if c and isinstance(c[0], (int, float)):
+def _nested(point, name: str, projection, path):
+    """A projector of GeoJSON's nested coordinate lists: ``project(coordinates, key)`` applies
+    ``point(position) -> [x, y]`` to every position, with its ``name`` and ``projection`` (None: no geodetic
+    projection) for the map's frame; a position that is not [x, y] numbers is refused naming its key."""
+    def project(c, key):
+        if not isinstance(c, list):  # a string recursed on its own characters: RecursionError
+            raise InputError(f"expected a list of positions, got {c!r:.40}", file=path, key=key)
+        if c and not isinstance(c[0], list):
+            if len(c) < 2 or not all(finite_number(v) for v in c[:2]):
+                raise InputError(f"a position must be [x, y] finite numbers, got {c!r:.60}", file=path, key=key)
             return point(c)
-        return [project(x) for x in c]
+        return [project(x, f"{key}[{i}]") for i, x in enumerate(c)]
     project.name = name
     project.projection = projection
     return project

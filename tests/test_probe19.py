@@ -1,0 +1,74 @@
+"""Session 19's probe (eval/results/probe19_notes.md): each test is one defect a demanding user
+met, asserting what they now see (the message naming the file and key, or the right result)."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bevclassic.errors import InputError
+
+DATA = Path(os.environ.get("BEVCLASSIC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+KARLSRUHE = DATA / "lanelet2-karlsruhe" / "mapping_example.osm"
+
+_SQUARE = [[24.94, 60.17], [24.95, 60.17], [24.95, 60.175], [24.94, 60.175], [24.94, 60.17]]
+
+
+def _collection(tmp_path, *features, name="m.geojson"):
+    p = tmp_path / name
+    p.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": props, "geometry": geom} for props, geom in features]}))
+    return p
+
+
+# --- GeoJSON: what is skipped decides nothing; a bad lon/lat position is named -----------------------
+def test_geojson_skipped_layers_do_not_decide_degrees_or_the_projection(tmp_path):
+    from bevclassic.vector.geojson import read_geojson
+
+    road = ({"layer": "drivable_area"}, {"type": "Polygon", "coordinates": [_SQUARE]})
+    alone = read_geojson(_collection(tmp_path, road, name="alone.geojson"))
+    # a building of another town (skipped) made the file span 15 degrees: read as metres, a 0 m x 0 m map
+    far = ({"layer": "building"}, {"type": "Polygon", "coordinates": [[[10, 50], [10.001, 50], [10.001, 50.001],
+                                                                     [10, 50]]]})
+    poi = ({"layer": "drivable_area"}, {"type": "Point", "coordinates": [0, 0]})  # a Point is skipped too
+    vm = read_geojson(_collection(tmp_path, road, far, poi))
+    assert vm.projection is not None and vm.projection == alone.projection
+    assert vm.frame.endswith(alone.frame.split(":", 2)[2])
+    x0, y0, x1, y1 = vm.bounds
+    assert 540 < x1 - x0 < 600 and 540 < y1 - y0 < 600  # 0.01 deg lon x 0.005 deg lat at 60 N
+    np.testing.assert_allclose(vm.bounds, alone.bounds)
+
+
+@pytest.mark.parametrize("bad, key", [
+    (["24.95", 60.17], "features[0].geometry.coordinates[0][1]"),   # was a RecursionError traceback
+    ([24.95, True], "features[0].geometry.coordinates[0][1]"),      # true read as latitude 1 (then metres)
+    ([24.95], "features[0].geometry.coordinates[0][1]"),
+])
+def test_geojson_lonlat_position_that_is_not_numbers_is_named(tmp_path, bad, key):
+    from bevclassic.vector.geojson import read_geojson
+
+    ring = [list(p) for p in _SQUARE]
+    ring[1] = bad
+    good = ({"layer": "drivable_area"}, {"type": "Polygon", "coordinates": [_SQUARE]})
+    p = _collection(tmp_path, ({"layer": "drivable_area"}, {"type": "Polygon", "coordinates": [ring]}), good)
+    with pytest.raises(InputError) as e:
+        read_geojson(p)
+    assert e.value.key == key and "finite numbers" in str(e.value) and e.value.file == str(p)
+
+
+# --- Lanelet2: a node nothing uses does not move the map's UTM zone ---------------------------------
+@pytest.mark.skipif(not KARLSRUHE.is_file(), reason=f"real Lanelet2 map not found: {KARLSRUHE}")
+def test_lanelet2_stray_node_does_not_move_the_projection(tmp_path):
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    text = KARLSRUHE.read_text()
+    first = text.index("<node ")
+    stray = tmp_path / "stray.osm"
+    # JOSM leaves such nodes (a node at 0, 0; a node of a deleted way): the map went to zone 31 at 272 km
+    stray.write_text(text[:first] + "<node id='99999999' lat='0.0' lon='0.0' />\n  " + text[first:])
+    ref, vm = read_lanelet2(KARLSRUHE), read_lanelet2(stray)
+    assert vm.frame == ref.frame == "lanelet2:utm32N-(458000,5428000)"
+    np.testing.assert_allclose(vm.bounds, ref.bounds, atol=1e-6)
