@@ -83,10 +83,6 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
             and np.abs(lats_a).max() <= 90 and np.abs(lons_a).max() <= 180):
         bad = int(np.flatnonzero(~(np.abs(lats_a) <= 90) | ~(np.abs(lons_a) <= 180))[0])
         raise InputError("node latitude/longitude out of range", file=path, key=f"node {ids[bad]}")
-    proj = projection if isinstance(projection, Projection) else projection_for(lats_a, lons_a, kind=projection)
-    xy = proj.forward(lats_a, lons_a)
-    node_xy = dict(zip(ids, xy))
-
     ways: dict[str, tuple[dict, list[str]]] = {}
     for w in root.iter("way"):
         if _deleted(w):
@@ -94,6 +90,17 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
             continue
         tags = {t.get("k"): t.get("v") for t in w.findall("tag")}
         ways[w.get("id")] = (tags, [nd.get("ref") for nd in w.findall("nd")])
+    if not isinstance(projection, Projection):
+        # the zone from the nodes of what may be drawn: one stray node (JOSM's 0, 0; a node no way uses)
+        # moved the map into another UTM zone, off Lanelet2's frame, its lengths scaled
+        used = _mapped_nodes(root, ways)
+        at = np.fromiter((i in used for i in ids), bool, len(ids))
+        at = at if at.any() else np.ones(len(ids), bool)
+        proj = projection_for(lats_a[at], lons_a[at], kind=projection)
+    else:
+        proj = projection
+    xy = proj.forward(lats_a, lons_a)
+    node_xy = dict(zip(ids, xy))
 
     def way_xy(wid: str, where: str) -> np.ndarray:
         if wid not in ways:
@@ -183,6 +190,18 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
     notes = tuple(f"skipped {n} {k}" for k, n in sorted(skipped.items()))
     return VectorMap(tuple(features), frame=f"lanelet2:{proj.name}", projection=proj, source=src, repairs=tuple(repairs), notes=notes,
                      lanes=tuple(lanes))
+
+
+def _mapped_nodes(root, ways: dict[str, tuple[dict, list[str]]]) -> set[str]:
+    """Ids of the nodes of the ways a lanelet or a multipolygon uses, and of the typed linestrings
+    (stop lines, dividers, zebras) that are drawn."""
+    wids = {wid for wid, (tags, _) in ways.items()
+            if tags.get("type") in ("stop_line", "zebra_marking", *_DIVIDER_WIDTH)}
+    for rel in root.iter("relation"):
+        rtype = next((t.get("v") for t in rel.findall("tag") if t.get("k") == "type"), None)
+        if rtype in ("lanelet", "multipolygon") and not _deleted(rel):
+            wids.update(m.get("ref") for m in rel.findall("member") if m.get("type", "way") == "way")
+    return {r for wid in wids if wid in ways for r in ways[wid][1]}
 
 
 def _deleted(element) -> bool:
