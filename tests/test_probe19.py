@@ -72,3 +72,20 @@ def test_lanelet2_stray_node_does_not_move_the_projection(tmp_path):
     ref, vm = read_lanelet2(KARLSRUHE), read_lanelet2(stray)
     assert vm.frame == ref.frame == "lanelet2:utm32N-(458000,5428000)"
     np.testing.assert_allclose(vm.bounds, ref.bounds, atol=1e-6)
+
+
+@pytest.mark.parametrize("edit, key, says", [
+    (("lat='49.00343904846'", "lat='49,00343904846'"), "node 38994.lat", "lat must be a number of degrees"),
+    ((" lon='8.42418467193'", ""), "node 38994.lon", "lon missing"),
+    (("lon='8.42418467193'", "lon='181'"), "node 38994.lon", "longitude out of range, got 181"),
+])
+@pytest.mark.skipif(not KARLSRUHE.is_file(), reason=f"real Lanelet2 map not found: {KARLSRUHE}")
+def test_lanelet2_bad_node_names_line_and_field(tmp_path, edit, key, says):
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    p = tmp_path / "bad.osm"
+    p.write_text(KARLSRUHE.read_text().replace(*edit, 1))
+    # was "key 'node 38994': node needs id, lat and lon" for each (no line, no field, no value)
+    with pytest.raises(InputError) as e:
+        read_lanelet2(p)
+    assert (e.value.line, e.value.key) == (4, key) and says in e.value.reason

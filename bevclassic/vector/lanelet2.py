@@ -28,6 +28,7 @@ traffic islands, regulatory elements) is skipped and counted in ``notes``.
 """
 from __future__ import annotations
 
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -70,19 +71,27 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         if _deleted(n):
             deleted += 1
             continue
-        try:
-            ids.append(n.attrib["id"])
-            lats.append(float(n.attrib["lat"]))
-            lons.append(float(n.attrib["lon"]))
-        except (KeyError, ValueError):
-            raise InputError("node needs id, lat and lon", file=path, key=f"node {n.get('id')}") from None
+        nid = n.get("id")
+        for field in ("id", "lat", "lon"):
+            v = n.get(field)
+            if v is None:
+                raise InputError(f"node needs id, lat and lon; {field} missing", file=path,
+                                 line=_line_of(path, "node", nid), key=f"node {nid}.{field}" if nid else "node")
+            if field != "id" and not _is_float(v):  # "49,0034" (a decimal comma), "" or "abc"
+                raise InputError(f"{field} must be a number of degrees, got {v!r:.40}", file=path,
+                                 line=_line_of(path, "node", nid), key=f"node {nid}.{field}")
+        ids.append(nid)
+        lats.append(float(n.get("lat")))
+        lons.append(float(n.get("lon")))
     if not ids:
         raise InputError("no nodes in the file", file=path, key="node")
     lats_a, lons_a = np.array(lats), np.array(lons)
     if not (np.isfinite(lats_a).all() and np.isfinite(lons_a).all()
             and np.abs(lats_a).max() <= 90 and np.abs(lons_a).max() <= 180):
         bad = int(np.flatnonzero(~(np.abs(lats_a) <= 90) | ~(np.abs(lons_a) <= 180))[0])
-        raise InputError("node latitude/longitude out of range", file=path, key=f"node {ids[bad]}")
+        field, v = ("lat", lats[bad]) if not abs(lats[bad]) <= 90 else ("lon", lons[bad])
+        raise InputError(f"node {'latitude' if field == 'lat' else 'longitude'} out of range, got {v}", file=path,
+                         line=_line_of(path, "node", ids[bad]), key=f"node {ids[bad]}.{field}")
     ways: dict[str, tuple[dict, list[str]]] = {}
     for w in root.iter("way"):
         if _deleted(w):
@@ -108,7 +117,8 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         refs = ways[wid][1]
         missing = [r for r in refs if r not in node_xy]
         if missing:
-            raise InputError(f"node {missing[0]} does not exist", file=path, key=f"way {wid}")
+            raise InputError(f"node {missing[0]} does not exist", file=path, line=_line_of(path, "way", wid),
+                             key=f"way {wid}")
         return np.array([node_xy[r] for r in refs], float).reshape(-1, 2)
 
     repairs: list[str] = []
@@ -202,6 +212,27 @@ def _mapped_nodes(root, ways: dict[str, tuple[dict, list[str]]]) -> set[str]:
         if rtype in ("lanelet", "multipolygon") and not _deleted(rel):
             wids.update(m.get("ref") for m in rel.findall("member") if m.get("type", "way") == "way")
     return {r for wid in wids if wid in ways for r in ways[wid][1]}
+
+
+def _is_float(v: str) -> bool:
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
+
+
+def _line_of(path: Path, element: str, eid: str | None) -> int | None:
+    """The 1-based line of ``<element ... id='eid'`` in the file, for an error's location (ElementTree
+    keeps no line numbers; read line by line on the error path only)."""
+    if eid is None:
+        return None
+    pat = re.compile(rf"<{element}\s[^>]*?\bid\s*=\s*[\"']{re.escape(eid)}[\"']")
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for i, text in enumerate(f, 1):
+            if pat.search(text):
+                return i
+    return None
 
 
 def _deleted(element) -> bool:
