@@ -89,3 +89,51 @@ def test_lanelet2_bad_node_names_line_and_field(tmp_path, edit, key, says):
     with pytest.raises(InputError) as e:
         read_lanelet2(p)
     assert (e.value.line, e.value.key) == (4, key) and says in e.value.reason
+
+
+# --- point clouds: a structured array, an intensity of NaN, booleans -------------------------------------
+def _sweep(n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    xyz = np.c_[rng.uniform(-30, 30, (n, 2)), rng.uniform(-1.8, 1.0, n)].astype(np.float32)
+    return xyz, rng.uniform(0, 255, n).astype(np.float32)
+
+
+def test_structured_npy_is_read_by_field_name(tmp_path):
+    from bevclassic.lidar.io import read_point_cloud
+
+    xyz, inten = _sweep()
+    s = np.zeros(len(xyz), dtype=[("intensity", "<f4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f8"), ("ring", "<u2")])
+    s["x"], s["y"], s["z"], s["intensity"], s["ring"] = *xyz.T, inten, np.arange(len(xyz)) % 32
+    np.save(tmp_path / "s.npy", s)
+    # pypcd / ros_numpy save clouds so: "expected an (N, >=3) array ..., got shape (400,)"
+    c = read_point_cloud(tmp_path / "s.npy")
+    np.testing.assert_array_equal(c.xyz, xyz)
+    np.testing.assert_array_equal(c.intensity, inten)
+    np.testing.assert_array_equal(c.ring, np.arange(len(xyz)) % 32)
+    noz = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("intensity", "<f4")])
+    np.save(tmp_path / "noz.npy", noz)
+    with pytest.raises(InputError, match=r"noz\.npy, key 'z': a structured array needs fields x, y and z"):
+        read_point_cloud(tmp_path / "noz.npy")
+
+
+def test_an_intensity_column_of_nan_keeps_the_points(tmp_path):
+    from bevclassic.lidar.io import read_point_cloud
+
+    xyz, inten = _sweep()
+    np.save(tmp_path / "n.npy", np.c_[xyz, np.full(len(xyz), np.nan, np.float32)])
+    # was "only 0 of 400 points are finite (400 rows with NaN/inf dropped)": the points were fine
+    c = read_point_cloud(tmp_path / "n.npy")
+    assert len(c) == 400 and c.intensity is None and c.n_dropped == 0
+    np.testing.assert_array_equal(c.xyz, xyz)
+    inten[:7] = np.nan  # some NaN intensities: those rows are dropped, as before
+    np.save(tmp_path / "p.npy", np.c_[xyz, inten])
+    c = read_point_cloud(tmp_path / "p.npy")
+    assert len(c) == 393 and c.n_dropped == 7 and np.isfinite(c.intensity).all()
+
+
+def test_a_cloud_of_booleans_is_refused(tmp_path):
+    from bevclassic.lidar.io import read_point_cloud
+
+    np.save(tmp_path / "b.npy", np.ones((100, 3), bool))  # every point at (1, 1, 1): a BEV was written
+    with pytest.raises(InputError, match=r"b\.npy: x, y, z must be numbers, got dtype bool"):
+        read_point_cloud(tmp_path / "b.npy")

@@ -4,7 +4,8 @@ Formats (``sensors.lidar_format``):
 
 * ``nuscenes_bin``: float32 records x, y, z, intensity, ring (``*.pcd.bin``).
 * ``kitti_bin``: float32 records x, y, z, intensity (``*.bin``).
-* ``npy``: an (N, >=3) array: x, y, z[, intensity[, ring]].
+* ``npy``: an (N, >=3) array: x, y, z[, intensity[, ring]]; or a structured array with fields ``x``,
+  ``y``, ``z`` (and ``intensity`` / ``reflectance``, ``ring`` / ``laser_number``), as pypcd and ros_numpy save one.
 * ``npz``: arrays ``xyz`` (N, 3) with optional ``intensity`` and ``laser_number`` / ``ring``
   (the Argoverse 2 derived files), or a single (N, >=3) array ``points``.
 * ``pcd`` / ``ply``: read with open3d's tensor reader (optional extra ``lidar``), which keeps
@@ -221,7 +222,8 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
     Returns
     -------
     PointCloud
-        Non-finite rows are dropped and counted in ``n_dropped``.
+        Non-finite rows are dropped and counted in ``n_dropped``; an intensity column without one
+        finite value is no intensity (``None``), its points kept.
 
     Raises
     ------
@@ -257,7 +259,8 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
 
 def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
     for name, a in (("x, y, z", xyz), ("intensity", inten)):
-        if a is not None and np.asarray(a).dtype.kind not in "biuf":  # an .npy of strings converted or raised
+        # an .npy of strings converted or raised; one of booleans put every point at (1, 1, 1)
+        if a is not None and np.asarray(a).dtype.kind not in "iuf":
             raise InputError(f"{name} must be numbers, got dtype {np.asarray(a).dtype}", file=path)
     xyz = np.asarray(xyz, np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -268,7 +271,11 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
     finite = np.all(np.isfinite(xyz), axis=1)
     if inten is not None:
         inten = np.asarray(inten, np.float64).reshape(-1)
-        finite &= np.isfinite(inten)
+        ok = np.isfinite(inten)
+        if ok.any():
+            finite &= ok
+        else:  # a column of NaN is an intensity the sensor did not give: the points stand ("0 of N finite")
+            inten = None
     n_drop = int(n - finite.sum())
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
@@ -293,6 +300,8 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
 
 
 def _columns(arr: np.ndarray, path) -> tuple:
+    if arr.dtype.names is not None:
+        return _named_columns(arr, path)
     if arr.ndim != 2 or arr.shape[1] < 3:
         raise InputError(f"expected an (N, >=3) array of x, y, z[, intensity[, ring]], got shape "
                          f"{arr.shape}", file=path)
@@ -302,6 +311,23 @@ def _columns(arr: np.ndarray, path) -> tuple:
     inten = arr[:, 3] if arr.shape[1] >= 4 else None
     ring = arr[:, 4] if arr.shape[1] >= 5 else None  # kept by _clean only when it is a laser index
     return arr[:, :3], inten, ring
+
+
+def _named_columns(arr: np.ndarray, path) -> tuple:
+    """x, y, z, intensity and ring of a structured array (fields by name, as pypcd and ros_numpy save a
+    cloud): it was refused as "expected an (N, >=3) array, got shape (N,)"."""
+    names = arr.dtype.names
+    missing = [c for c in "xyz" if c not in names]
+    if missing:
+        raise InputError(f"a structured array needs fields x, y and z; {missing} missing (fields: {list(names)})",
+                         file=path, key=", ".join(missing))
+    a = arr.reshape(-1)
+    inten = next((a[k] for k in _INTENSITY_FIELDS if k in names), None)
+    ring = next((a[k] for k in _RING_FIELDS if k in names), None)
+    for k in ("x", "y", "z"):
+        if a[k].dtype.kind not in "iuf" or a[k].dtype.shape:
+            raise InputError(f"field {k!r} must be numbers, got dtype {a[k].dtype}", file=path, key=k)
+    return np.stack([a["x"], a["y"], a["z"]], 1), inten, ring
 
 
 def _read_bin(path: Path, fmt: str):
