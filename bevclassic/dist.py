@@ -8,9 +8,11 @@ its local loop).
 
 * A task is a short run of consecutive samples (the local pool's chunks: ordered by map
   and window, at most 8), so a worker keeps one window's index for the samples that
-  share it. Each worker thread opens the dataset and builds the localizer once per
-  (dataset, config) and keeps them between tasks (:func:`_state`): a map and its index
-  are loaded once per worker, not per task.
+  share it. Each worker thread opens the dataset and builds the localizer once per run
+  and keeps them between that run's tasks (:func:`_state`): a map and its index are loaded
+  once per worker and run, not per task. Not across runs: workers outlive them, and a
+  dataset rewritten in place between two runs (``synth --overwrite``) was read from the
+  first run's records (every sample "no sample with id ...", or its old pose and window).
 * A worker that dies mid-run loses nothing that was written: the scheduler re-runs its
   tasks on the others (Dask's own rescheduling; ``retries`` also re-runs a task that
   raised outside the per-sample error handling).
@@ -36,7 +38,7 @@ __all__ = ["run_on_dask", "localize_chunk_task", "require_distributed", "check_s
 SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
 _ADDRESS = re.compile(r"^(?:(?P<scheme>[^:/]*)://)?(?P<host>\[[0-9A-Fa-f:.%]+\]|[A-Za-z0-9_.-]+):(?P<port>[0-9]+)$")
 
-#: (thread, dataset folder, config JSON) -> {"dataset", "localizer"} on a worker
+#: (thread, dataset folder, config JSON, allow_outside, run id) -> {"dataset", "localizer"} on a worker
 _CACHE: dict[tuple, dict] = {}
 _CACHE_LOCK = threading.Lock()
 
@@ -66,10 +68,10 @@ def check_scheduler_address(address: str) -> str:
     return address
 
 
-def _state(root: str, cfg_json: str, allow_outside: bool = False) -> dict:
-    """This worker thread's dataset and localizer for a run, built on first use and kept;
-    a worker serving another dataset or config drops the old ones (memory: one run's)."""
-    key = (threading.get_ident(), root, cfg_json, allow_outside)
+def _state(root: str, cfg_json: str, allow_outside: bool = False, run_id: str = "") -> dict:
+    """This worker thread's dataset and localizer for the run ``run_id``, built on its first task and
+    kept for its others; a worker serving another run drops the old ones (memory: one run's)."""
+    key = (threading.get_ident(), root, cfg_json, allow_outside, run_id)
     state = _CACHE.get(key)
     if state is None:
         from .evaluation import _open_state
@@ -82,11 +84,12 @@ def _state(root: str, cfg_json: str, allow_outside: bool = False) -> dict:
     return state
 
 
-def localize_chunk_task(root: str, cfg_json: str, ids: Sequence[str], allow_outside: bool = False) -> list:
-    """The task a worker runs: localize ``ids`` with the cached state (Predictions)."""
+def localize_chunk_task(root: str, cfg_json: str, ids: Sequence[str], allow_outside: bool = False,
+                        run_id: str = "") -> list:
+    """The task a worker runs: localize ``ids`` with the run's cached state (Predictions)."""
     from .evaluation import _localize_one
 
-    state = _state(root, cfg_json, allow_outside)
+    state = _state(root, cfg_json, allow_outside, run_id)
     return [_localize_one(i, state) for i in ids]
 
 
@@ -159,8 +162,10 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
                            f"it at this path), e.g. {w}: {why}")
         n_workers = len(client.scheduler_info()["workers"])
         cfg_json = json.dumps(cfg, sort_keys=True)
+        run_id = uuid.uuid4().hex  # the workers' state is this run's: the dataset as it is now
         # submitted in window order: the scheduler runs earlier submissions first
-        futures = [client.submit(localize_chunk_task, root, cfg_json, chunk, allow_outside, pure=False, retries=retries,
+        futures = [client.submit(localize_chunk_task, root, cfg_json, chunk, allow_outside, run_id, pure=False,
+                                 retries=retries,
                                  key=f"bevclassic-localize-{chunk[0]}-{uuid.uuid4().hex[:12]}")
                    for chunk in chunk_ids(list(ids), n_workers)]
         for fut in distributed.as_completed(futures, loop=client.loop):

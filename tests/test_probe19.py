@@ -137,3 +137,28 @@ def test_a_cloud_of_booleans_is_refused(tmp_path):
     np.save(tmp_path / "b.npy", np.ones((100, 3), bool))  # every point at (1, 1, 1): a BEV was written
     with pytest.raises(InputError, match=r"b\.npy: x, y, z must be numbers, got dtype bool"):
         read_point_cloud(tmp_path / "b.npy")
+
+
+# --- Dask: a long-lived worker does not serve a dataset rewritten since its last run ---------------------
+def test_dask_worker_reads_the_dataset_as_it_is_now(tmp_path):
+    distributed = pytest.importorskip("distributed", reason="the dist extra (dask[distributed]) is not installed")
+    from bevclassic.dataset import read_predictions
+    from bevclassic.evaluation import evaluate
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    _, cfg = resolve("fast")
+    ds = tmp_path / "ds"
+    # worker threads in this process over tcp: the workers outlive a run, as `dask worker`s do
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp",
+                                  host="127.0.0.1", dashboard_address=":0") as cluster:
+        write_dataset(ds, seed=8, samples=2, level="clean", town_size_m=600.0, query_m=60.0)
+        first = evaluate(ds, tmp_path / "r1", cfg, plots=False, scheduler=cluster.scheduler_address)
+        assert first.new == 2 and first.errors == 0
+        # the same folder rewritten (synth --overwrite): the worker kept the first run's Dataset, and every
+        # sample became "error: UnknownSampleError: ... no sample with id 'synth9_00000'"
+        write_dataset(ds, seed=9, samples=3, level="clean", town_size_m=600.0, query_m=60.0, overwrite=True)
+        evaluate(ds, tmp_path / "r2", cfg, plots=False, scheduler=cluster.scheduler_address)
+    preds = read_predictions(tmp_path / "r2" / "predictions.jsonl")
+    assert sorted(preds) == ["synth9_00000", "synth9_00001", "synth9_00002"]
+    assert all(p.ok for p in preds.values()), [p.extra.get("reason") for p in preds.values()]
