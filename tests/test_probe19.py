@@ -162,3 +162,28 @@ def test_dask_worker_reads_the_dataset_as_it_is_now(tmp_path):
     preds = read_predictions(tmp_path / "r2" / "predictions.jsonl")
     assert sorted(preds) == ["synth9_00000", "synth9_00001", "synth9_00002"]
     assert all(p.ok for p in preds.values()), [p.extra.get("reason") for p in preds.values()]
+
+
+# --- GeoJSON line widths -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("width", [True, [3], "3,5", "wide"])
+def test_geojson_line_width_that_is_no_number_is_named(tmp_path, width):
+    from bevclassic.cli import main
+
+    road = ({"layer": "drivable_area"}, {"type": "Polygon", "coordinates": [[[0, 0], [200, 0], [200, 200], [0, 200]]]})
+    line = ({"layer": "divider", "width_m": width}, {"type": "LineString", "coordinates": [[10, 10], [150, 10]]})
+    p = _collection(tmp_path, road, line)
+    # true drew a 1 m line; [3] and "3,5" were TypeError / ValueError tracebacks
+    assert main(["map", "info", str(p)]) == 1
+    with pytest.raises(InputError) as e:
+        from bevclassic.vector.geojson import read_geojson
+
+        read_geojson(p)
+    assert e.value.key == "features[1].properties.width_m" and "number of metres" in e.value.reason
+
+
+def test_geojson_line_width_as_text_is_read_in_metres(tmp_path):
+    from bevclassic.vector.geojson import read_geojson
+
+    line = ({"layer": "divider", "width_m": "0.3"}, {"type": "LineString", "coordinates": [[10, 10], [150, 10]]})
+    (f,) = read_geojson(_collection(tmp_path, line)).features  # GIS exports write numeric fields as text
+    assert f.width_m == 0.3

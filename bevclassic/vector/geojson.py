@@ -146,15 +146,28 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
                 raise InputError(f"must be true or false, got {dashed!r:.40}", file=path,
                                  key=f"{key}.properties.dashed")
             dashed = bool(dashed)
+            width = props.get("width_m")
+            if width is not None and (isinstance(width, (bool, list, dict)) or not _is_number(width)):
+                raise InputError(f"must be a number of metres, got {width!r:.40}", file=path,
+                                 key=f"{key}.properties.width_m")
             for j, pts in enumerate(parts):
                 features.append(make_line(pts, id=fid if gtype == "LineString" else f"{fid}[{j}]", cls=cls,
-                                          width_m=props.get("width_m"), dash_m=dash_m if dashed else None,
+                                          width_m=width, dash_m=dash_m if dashed else None,
                                           source=src))
     notes = (how,) + tuple(f"skipped {n} feature(s) of {k!r}" for k, n in sorted(skipped.items()))
     proj = getattr(project, "projection", None)
     frame = f"geojson:{path.stem}" + (f":{project.name}" if project is not None else "")
     return VectorMap(tuple(features), frame=frame, source=src, repairs=tuple(repairs), notes=notes,
                      projection=proj)
+
+
+def _is_number(v) -> bool:
+    """A number, or a string of one (GIS exports write numeric fields as text: "3.5")."""
+    try:
+        float(v)
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def _feature_id(feat: Mapping, key: str) -> str:

@@ -313,7 +313,12 @@ def make_line(points: Sequence, *, id: str, cls: str, width_m: float | None = No
     a = _coords(points, source=src, key=id, what="polyline")
     if len(np.unique(a, axis=0)) < 2:
         raise InputError("polyline has fewer than 2 distinct points", file=src, key=id)
-    w = LINE_WIDTH_M.get(cls, 0.15) if width_m is None else float(width_m)
+    try:  # true is no width (it drew 1 m); a list or "3,5" raised a bare TypeError / ValueError
+        w = LINE_WIDTH_M.get(cls, 0.15) if width_m is None else float(width_m)
+        if isinstance(width_m, bool):
+            raise TypeError
+    except (TypeError, ValueError):
+        raise InputError(f"line width must be a number of metres, got {width_m!r:.40}", file=src, key=id) from None
     if not (math.isfinite(w) and w > 0):
         raise InputError(f"line width must be positive, got {width_m!r}", file=src, key=id)
     if w > LINE_MAX_WIDTH_M:
