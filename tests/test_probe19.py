@@ -187,3 +187,36 @@ def test_geojson_line_width_as_text_is_read_in_metres(tmp_path):
     line = ({"layer": "divider", "width_m": "0.3"}, {"type": "LineString", "coordinates": [[10, 10], [150, 10]]})
     (f,) = read_geojson(_collection(tmp_path, line)).features  # GIS exports write numeric fields as text
     assert f.width_m == 0.3
+
+
+# --- OSM XML: libosmium's complaints located; a coordinate out of range is no "outside the extract" -------
+_OSM = """<?xml version='1.0' encoding='UTF-8'?>
+<osm version='0.6'>
+  <node id='1' lat='60.17' lon='24.94' />
+  <node id='2' lat='60.171' lon='24.941' />
+  <node id='3' lat='60.172' lon='24.941' />
+  <way id='10'>
+    <nd ref='1' /><nd ref='2' /><nd ref='3' />
+    <tag k='highway' v='residential' />
+  </way>
+</osm>
+"""
+
+
+@pytest.mark.parametrize("edit, line, key, says", [
+    (("<nd ref='2'", "<nd ref='x2'"), 7, "nd.ref", "illegal id: 'x2'"),                     # was a ValueError traceback
+    (("<way id='10'>", "<way id='10' timestamp='yesterday'>"), 6, "way 10.timestamp", "timestamp"),  # likewise
+    (("lat='60.171'", "lat='abc'"), 4, "node 2.lat", "wrong format for coordinate"),       # was file only
+    (("lat='60.171'", "lat='95'"), 4, "node 2.lat", "latitude out of range, got 95"),      # was "outside the extract"
+    (("lon='24.941' />\n  <node id='3'", "lon='-181' />\n  <node id='3'"), 4, "node 2.lon", "longitude out of range"),
+])
+def test_osm_xml_errors_name_line_and_field(tmp_path, edit, line, key, says):
+    from bevclassic.vector.osm import read_osm
+
+    p = tmp_path / "m.osm"
+    p.write_text(_OSM.replace(*edit, 1))
+    with pytest.raises(InputError) as e:
+        read_osm(p)
+    assert (e.value.line, e.value.key) == (line, key) and says in e.value.reason, str(e.value)
+    p.write_text(_OSM)
+    assert len(read_osm(p).features) == 1  # the file as written reads

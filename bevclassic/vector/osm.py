@@ -295,6 +295,8 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
                 continue                                     # walkway areas come from the area pass
             pts = [(n.lon, n.lat, n.ref) for n in o.nodes if n.location.valid()]
             if len(pts) < len(o.nodes):
+                _check_node_ranges(o.nodes, path)
+            if len(pts) < len(o.nodes):
                 note("way nodes without a location (outside the extract)", len(o.nodes) - len(pts))
             if len(pts) < 2:
                 continue
@@ -328,8 +330,13 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
                 walks.append((wid, lonlat, w))
             else:
                 note(f"highway={hw} ways")
-    except (RuntimeError, osmium.InvalidLocationError) as e:
-        raise InputError(f"cannot read OSM data ({e})", file=path) from None
+    except InputError:
+        raise
+    except (RuntimeError, ValueError, osmium.InvalidLocationError) as e:
+        # libosmium names the value, not where it is ("illegal id: 'x2'", "can not parse timestamp: 'yesterday'"
+        # were ValueError tracebacks): a plain .osm is searched for it
+        line, key = _locate_xml_value(path, str(e))
+        raise InputError(f"cannot read OSM data ({e})", file=path, line=line, key=key) from None
 
     # -- one projection for everything drawn ---------------------------------------------
     parts = [r.lonlat for r in roads] + [w[1] for w in walks] + [c[1] for c in crossings_w]
@@ -410,6 +417,65 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
                     for k, n in sorted(notes.items()))
     return VectorMap(tuple(features), frame=f"osm:{proj.name}", source=src, repairs=tuple(repairs), notes=notes_t,
                      lanes=tuple(lanes_out), projection=proj)
+
+
+_UNDEFINED = 2147483647  # libosmium's coordinate of a node the file does not hold
+
+
+def _check_node_ranges(nodes, path: Path) -> None:
+    """Refuse a way node whose latitude or longitude the file gives out of range (lat='95'): libosmium
+    reads it as a node without a location, and it was counted as "outside the extract", the way drawn
+    without it."""
+    for n in nodes:
+        loc = n.location
+        if loc.valid() or loc.x == _UNDEFINED or loc.y == _UNDEFINED:
+            continue
+        lat, lon = loc.lat_without_check(), loc.lon_without_check()
+        field, v = ("lat", lat) if not -90 <= lat <= 90 else ("lon", lon)
+        raise InputError(f"node {'latitude' if field == 'lat' else 'longitude'} out of range, got {v:g}",
+                         file=path, line=_line_of(path, "node", str(n.ref)), key=f"node {n.ref}.{field}")
+
+
+def _plain_xml(path: Path) -> bool:
+    return path.name.lower().endswith(".osm")
+
+
+def _line_of(path: Path, element: str, eid: str) -> int | None:
+    """The 1-based line of ``<element ... id='eid'`` in a plain ``.osm`` (read line by line, on an
+    error path only), else None."""
+    if not _plain_xml(path):
+        return None
+    pat = re.compile(r"<" + element + r"\s[^>]*?\bid\s*=\s*[\"']" + re.escape(eid) + r"[\"']")
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for i, text in enumerate(f, 1):
+            if pat.search(text):
+                return i
+    return None
+
+
+_QUOTED = re.compile(r"'([^']*)'\s*$")
+_ELEMENT_OPEN = re.compile(r"<(node|way|relation|nd|member|tag)\b[^<>]*$")
+_ID_VALUE = re.compile(r"\bid\s*=\s*[\"'](-?\d+)[\"']")
+
+
+def _locate_xml_value(path: Path, message: str) -> tuple[int | None, str | None]:
+    """(line, "element id.attribute") of the first attribute of a plain ``.osm`` whose value ends with the
+    value libosmium's ``message`` quotes last (``wrong format for coordinate: 'abc'``; ``characters after
+    coordinate: '.5'`` of lat='60.1.5'), else (None, None)."""
+    m = _QUOTED.search(message)
+    if not _plain_xml(path) or m is None or not m.group(1):
+        return None, None
+    pat = re.compile(r"(\w+)\s*=\s*[\"'][^\"'<>]*" + re.escape(m.group(1)) + r"[\"']")
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for i, text in enumerate(f, 1):
+            hit = pat.search(text)
+            if hit:
+                tag = _ELEMENT_OPEN.search(text[:hit.start()])
+                elem = tag.group(1) if tag else None
+                eid = _ID_VALUE.search(text[tag.start():]) if tag else None
+                where = f"{elem} {eid.group(1)}" if elem in ("node", "way", "relation") and eid else elem
+                return i, f"{where}.{hit.group(1)}" if where else hit.group(1)
+    return None, None
 
 
 def _area_class(tags) -> str | None:
