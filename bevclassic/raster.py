@@ -107,9 +107,13 @@ def check_raster_size(shape: Sequence[int], channels: int = 1, bytes_per_value: 
     n = float(h) * float(w) * max(int(channels), 1) * float(bytes_per_value)
     limit = max_raster_mb()
     if n > limit * 2 ** 20:
-        size = f"{n / 2 ** 30:.2f} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.1f} MiB"
+        size = (f"{n / 2 ** 30:.3g} GiB" if n >= 2 ** 40 else f"{n / 2 ** 30:.2f} GiB" if n >= 2 ** 30
+                else f"{n / 2 ** 20:.1f} MiB")
+        size = size if math.isfinite(n) else "far more than any memory holds"
+        # --res 1e-300 wrote two 300-digit pixel counts and "about inf GiB"
+        px = " x ".join(str(v) if v < 10 ** 9 else f"{float(v):.3g}" for v in (w, h))
         raise RasterTooLargeError(
-            f"{what} would be {w} x {h} px x {channels} layer(s), about {size}, above the "
+            f"{what} would be {px} px x {channels} layer(s), about {size}, above the "
             f"{limit:g} MiB raster limit; use a smaller window or a coarser resolution, or "
             f"{RAISE_LIMIT_HINT}", file=file, line=line, key=key)
     return int(n)

@@ -220,3 +220,16 @@ def test_osm_xml_errors_name_line_and_field(tmp_path, edit, line, key, says):
     assert (e.value.line, e.value.key) == (line, key) and says in e.value.reason, str(e.value)
     p.write_text(_OSM)
     assert len(read_osm(p).features) == 1  # the file as written reads
+
+
+# --- the raster limit's message stays readable at any size ---------------------------------------------
+def test_raster_limit_message_of_an_absurd_resolution_is_readable():
+    from bevclassic.raster import RasterTooLargeError, check_raster_size
+
+    # `map render --res 1e-300`: two 300-digit pixel counts and "about inf GiB" (a 700-character line)
+    with pytest.raises(RasterTooLargeError) as e:
+        check_raster_size((10 ** 303, 2 * 10 ** 303), 6, 3.0, what="map raster")
+    msg = str(e.value)
+    assert "2e+303 x 1e+303 px" in msg and "inf" not in msg and len(msg) < 300, msg
+    with pytest.raises(RasterTooLargeError, match=r"would be 40000 x 30000 px x 6 layer\(s\), about 20\.12 GiB"):
+        check_raster_size((30000, 40000), 6, 3.0, what="map raster")
