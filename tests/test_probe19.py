@@ -233,3 +233,34 @@ def test_raster_limit_message_of_an_absurd_resolution_is_readable():
     assert "2e+303 x 1e+303 px" in msg and "inf" not in msg and len(msg) < 300, msg
     with pytest.raises(RasterTooLargeError, match=r"would be 40000 x 30000 px x 6 layer\(s\), about 20\.12 GiB"):
         check_raster_size((30000, 40000), 6, 3.0, what="map raster")
+
+
+# --- a very long dashed line is cut only where a window needs it ---------------------------------------
+def test_long_dashed_line_is_drawn_the_same_and_cut_only_in_the_window(monkeypatch):
+    import time
+
+    import importlib
+
+    from bevclassic.vector.model import VectorMap, make_line
+    from bevclassic.vector.rasterize import map_frame_for, rasterize
+
+    rng = np.random.default_rng(3)
+    zigzag = np.c_[np.linspace(0, 24000, 300), rng.uniform(0, 300, 300)]  # > 20,000 dashes: cut per window
+    # a vertex typed with digits too many: a 10,000 km divider, 1.1 million dashes, 30 s and 590 MB per window
+    far = make_line(np.r_[[[10.0, 150.0], [390.0, 150.0]], [[1e7, 150.0]]], id="far", cls="divider",
+                    width_m=0.15, dash_m=(3.0, 6.0))
+    vm = VectorMap((make_line(zigzag, id="zz", cls="divider", width_m=0.6, dash_m=(1.0, 0.5)), far))
+    t0 = time.perf_counter()
+    windows = [(0, 0, 400, 400), (1234.5, 17.0, 1500.0, 260.0), (2800, 0, 3100, 300)]
+    new = [rasterize(vm, map_frame_for(w, 0.5)).layers for w in windows]
+    assert time.perf_counter() - t0 < 10
+    R = importlib.import_module("bevclassic.vector.rasterize")
+    monkeypatch.setattr(R, "_DASHES_WHOLE_MAX", 10 ** 9)  # every line dashed whole, as before
+    # the reference: the same lines, the far one cut at 4 km (beyond every window; its dashes there unchanged)
+    near = make_line([[10.0, 150.0], [390.0, 150.0], [4000.0, 150.0]], id="far", cls="divider", width_m=0.15,
+                     dash_m=(3.0, 6.0))
+    ref = VectorMap((vm.features[0], near))
+    for w, got in zip(windows, new):
+        want = rasterize(ref, map_frame_for(w, 0.5)).layers
+        np.testing.assert_array_equal(got, want)
+        assert got.any()

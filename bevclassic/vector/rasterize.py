@@ -101,20 +101,60 @@ def window_frame(window: Sequence[float], resolution: float, *, map_bounds: Sequ
     return map_frame_for(w, res)
 
 
-def dashed(line: LineString, dash_m: tuple[float, float]) -> MultiLineString:
-    """Cut ``line`` into dashes of ``dash_m = (on, off)`` metres starting at its first point."""
+#: a dashed line with more dashes than this is cut only where a canvas needs it (a vertex typed a few
+#: digits long made a 10,000 km divider: 1.1 million dashes, 30 s and 590 MB for one 400 m window)
+_DASHES_WHOLE_MAX = 20_000
+
+
+def dashed(line: LineString, dash_m: tuple[float, float], *, within: Sequence[float] | None = None) -> MultiLineString:
+    """Cut ``line`` into dashes of ``dash_m = (on, off)`` metres starting at its first point; with
+    ``within`` (x0, y0, x1, y1) only the dashes of the segments that meet that box (the same dashes,
+    the pattern still counted from the first point)."""
     on, off = dash_m
     length = line.length
+    if within is None:
+        spans = [(0.0, length)]
+    else:
+        xy = np.asarray(line.coords, float)[:, :2]
+        at = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+        lo, hi = np.minimum(xy[:-1], xy[1:]), np.maximum(xy[:-1], xy[1:])
+        x0, y0, x1, y1 = within
+        meets = (lo[:, 0] <= x1) & (hi[:, 0] >= x0) & (lo[:, 1] <= y1) & (hi[:, 1] >= y0)
+        spans = []
+        for i in np.flatnonzero(meets):  # the part of each segment inside the box (Liang-Barsky)
+            t = _inside(xy[i], xy[i + 1], within)
+            if t is not None:
+                spans.append((at[i] + t[0] * (at[i + 1] - at[i]), at[i] + t[1] * (at[i + 1] - at[i])))
     parts = []
-    s = 0.0
-    while s < length:
-        e = min(s + on, length)
-        if e > s:
-            seg = substring(line, s, e)
-            if isinstance(seg, LineString) and seg.length > 0:
-                parts.append(seg)
-        s += on + off
+    period = on + off
+    done = -math.inf  # the dashes start at k * period, each cut once though two segments meet it
+    for a, b in sorted(spans):
+        s = max(math.floor(a / period) * period, done)  # the dash that covers a, whole
+        while s < b:
+            done = s + period
+            e = min(s + on, length)
+            if e > s:
+                seg = substring(line, s, e)
+                if isinstance(seg, LineString) and seg.length > 0:
+                    parts.append(seg)
+            s += period
+    if within is not None:
+        return MultiLineString(parts)
     return MultiLineString(parts) if parts else MultiLineString([line])
+
+
+def _inside(p: np.ndarray, q: np.ndarray, box: Sequence[float]) -> tuple[float, float] | None:
+    """The parameters (t0, t1) in [0, 1] of the part of segment p -> q inside ``box``, or None."""
+    t0, t1 = 0.0, 1.0
+    d = q - p
+    for dv, lo_, hi_, pv in ((d[0], box[0], box[2], p[0]), (d[1], box[1], box[3], p[1])):
+        if dv == 0:
+            if not lo_ <= pv <= hi_:
+                return None
+            continue
+        a, b = (lo_ - pv) / dv, (hi_ - pv) / dv
+        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+    return (t0, t1) if t0 <= t1 else None
 
 
 def _to_cv(frame: MapFrame, coords) -> np.ndarray:
@@ -153,9 +193,11 @@ def _trace(mask: np.ndarray, frame: MapFrame, geom) -> None:
                       lineType=cv2.LINE_8, shift=_SHIFT)
 
 
-def _line_geometry(vmap: VectorMap, f: LineFeature):
+def _line_geometry(vmap: VectorMap, f: LineFeature, clip: Sequence[float]):
     if f.dash_m is None:
         return f.geometry
+    if f.geometry.length > _DASHES_WHOLE_MAX * (f.dash_m[0] + f.dash_m[1]):
+        return dashed(f.geometry, f.dash_m, within=clip)  # not cached: memory stays at a window's dashes
     cache = vmap.__dict__.setdefault("_dashes", {})  # lazy cache on the immutable map
     g = cache.get(f.id)
     if g is None:
@@ -194,10 +236,9 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
             if not g.is_empty:
                 _fill_exact(mask, frame, g)
             continue
-        line = _line_geometry(vmap, f)
         # clip with room for the half width so buffered ends are not cut square at the edge
-        g = shapely.clip_by_rect(line, clip[0] - f.width_m, clip[1] - f.width_m,
-                                 clip[2] + f.width_m, clip[3] + f.width_m)
+        room = (clip[0] - f.width_m, clip[1] - f.width_m, clip[2] + f.width_m, clip[3] + f.width_m)
+        g = shapely.clip_by_rect(_line_geometry(vmap, f, room), *room)
         if g.is_empty:
             continue
         if f.width_m > res:
