@@ -436,7 +436,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     from .mapindex import supports_map_index
 
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
-    map_indexed = supports_map_index(Localizer(cfg).retriever)
+    retriever = Localizer(cfg).retriever
+    map_indexed = supports_map_index(retriever)
     # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 0):
         raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
@@ -469,6 +470,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     unusable = _unusable_index_cache(ds) if map_indexed and saved else ""
     if unusable:  # the index is then built in memory by each process, on every run: said, not silent
         tell(unusable)
+    elif map_indexed and saved:
+        for text in _index_of_other_config(ds, uses, retriever):
+            tell(text)
 
     with FolderLock(out) as lock:
         if lock.took_over_text:
@@ -591,6 +595,28 @@ def check_limits() -> None:
     cache_max_bytes()
     max_points()
     max_raster_mb()
+
+
+def _index_of_other_config(ds: Dataset, uses: Mapping[str, int], retriever, max_maps: int = 20) -> list[str]:
+    """A note per map (of the first ``max_maps`` a saved index serves) whose index the cache holds only for
+    another retriever configuration: `bevclassic index` run with another --preset / --set was rebuilt by
+    the run without a word (minutes on a city map)."""
+    from .mapindex import cache_dir, index_key, one_sample_map, other_indexes
+
+    folder = cache_dir(ds.root)
+    if not folder.is_dir():
+        return []
+    out = []
+    for m in [m for m in uses if not one_sample_map(uses, m)][:max_maps]:
+        png = ds.path(m)
+        if not png.is_file():
+            continue
+        others = other_indexes(folder, m, png, retriever, index_key(png, ds.classes, retriever))
+        if others:
+            out.append(f"map index of {m}: the cache holds it only for another configuration ({others[0]}"
+                       f"{f'; and {len(others) - 1} more' if len(others) > 1 else ''}), so this run builds its "
+                       f"own; to build it ahead, run `bevclassic index` with this run's --preset / --set")
+    return out
 
 
 def _unusable_index_cache(ds: Dataset) -> str:

@@ -39,7 +39,8 @@ from .raster import MapRaster
 
 __all__ = ["INDEX_VERSION", "supports_map_index", "index_key", "save_index", "load_index", "build_index",
            "cache_dir", "MapIndexStore", "prune_cache", "cache_entries", "cache_max_bytes", "CACHE_MAX_ENV",
-           "DEFAULT_CACHE_MAX_GB", "touch", "index_lock", "read_index", "build_and_save"]
+           "DEFAULT_CACHE_MAX_GB", "touch", "index_lock", "read_index", "build_and_save", "index_about",
+           "other_indexes"]
 
 #: bump whenever the arrays an index holds, or how they are computed, change
 INDEX_VERSION = 4
@@ -115,17 +116,66 @@ def index_key(map_png: str | Path, classes, retriever) -> str:
     return h.hexdigest()
 
 
+def index_about(map_png: str | Path, retriever) -> dict:
+    """What an index is of, recorded in its metadata beside the key (which is a hash and says nothing):
+    the map's bytes (``map_sha256``, raster and sidecar) and the retriever's name and configuration. Lets
+    :func:`other_indexes` say that the cache holds this map's index for another configuration."""
+    png = Path(map_png)
+    return {"map_sha256": _files_hash(png, png.with_suffix(".json")).hexdigest(),
+            "retriever": json.loads(json.dumps(retriever_identity(retriever), sort_keys=True, default=str))}
+
+
+def _differences(theirs, ours, prefix: str = "") -> list[str]:
+    """The options in which two retriever identities differ, as ``name: theirs (this run: ours)``."""
+    if isinstance(theirs, dict) and isinstance(ours, dict):
+        out = []
+        for k in sorted(set(theirs) | set(ours), key=str):
+            out += _differences(theirs.get(k, "-"), ours.get(k, "-"), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [] if theirs == ours else [f"{prefix or 'retriever'} {json.dumps(theirs)} (this run: {json.dumps(ours)})"]
+
+
+def other_indexes(folder: str | Path, map_rel: str, map_png: str | Path, retriever, key: str) -> list[str]:
+    """How the cache's other indexes of this very map (same bytes; cache files only, their metadata read)
+    differ from the one ``key`` names, one line each; empty when the cache holds the wanted one, or none of
+    this map. An index written before its metadata recorded what it is of (``about``) is not counted."""
+    folder = Path(folder)
+    if cache_file(folder, map_rel, key).is_file():
+        return []
+    about = index_about(map_png, retriever)
+    out = []
+    for path, _, _ in cache_entries(folder):
+        if not path.name.startswith(Path(map_rel).stem + "-"):
+            continue
+        try:
+            with zipfile.ZipFile(path) as z:
+                meta = _read_meta(z)
+        except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError):
+            continue
+        theirs = meta.get("about") if isinstance(meta, dict) else None
+        if not isinstance(theirs, dict) or theirs.get("map_sha256") != about["map_sha256"]:
+            continue
+        diff = _differences(theirs.get("retriever"), about["retriever"])
+        if meta.get("version") != INDEX_VERSION:
+            diff.append(f"index version {meta.get('version')} (this code: {INDEX_VERSION})")
+        out.append(f"{path.name}: " + ("; ".join(diff) if diff else "other classes"))
+    return out
+
+
 def build_index(retriever, map_raster: MapRaster):
     return retriever.prepare_map(map_raster)
 
 
-def save_index(path: str | Path, index, key: str) -> Path:
-    """Write ``index`` (its ``meta()`` and ``arrays()``) with ``key``; atomic (temp file + rename)."""
+def save_index(path: str | Path, index, key: str, *, about: dict | None = None) -> Path:
+    """Write ``index`` (its ``meta()`` and ``arrays()``) with ``key`` and what it is of (``about``:
+    :func:`index_about`); atomic (temp file + rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.ascontiguousarray(v) for k, v in index.arrays().items()}
     meta = {"format": _FORMAT, "version": INDEX_VERSION, "key": key, "index": index.meta(),
             "arrays": {k: [list(v.shape), v.dtype.str] for k, v in arrays.items()}}
+    if about is not None:
+        meta["about"] = about
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -468,7 +518,8 @@ class MapIndexStore:
                 index, self.last = built, "built-unsaved"
         if index is None:
             index, self.last = build_and_save(path, retriever, key, lambda: dataset.load_map(map_rel, sample=sample),
-                                              built=built, unsaved_ok=True)
+                                              built=built, unsaved_ok=True,
+                                              about=index_about(dataset.path(map_rel), retriever))
             if self.last == "built":
                 prune_cache(folder, keep=(path,), max_bytes=cap)
         self.key, self.index = key, index
@@ -490,7 +541,7 @@ def read_index(path: str | Path, retriever, key: str, *, cached: bool = True):
 
 
 def build_and_save(path: str | Path, retriever, key: str, load_map, *, cached: bool = True, force: bool = False,
-                   built=None, unsaved_ok: bool = False):
+                   built=None, unsaved_ok: bool = False, about: dict | None = None):
     """Build the index of ``retriever`` for the map ``load_map()`` gives (or take ``built``), save it at
     ``path`` and return it read back (memory-mapped: processes that load one file share its pages) with
     what happened: ``(index, "built")``.
@@ -510,7 +561,7 @@ def build_and_save(path: str | Path, retriever, key: str, load_map, *, cached: b
                 return index, "loaded"
         index = built if built is not None else build_index(retriever, load_map())
         try:
-            save_index(path, index, key)
+            save_index(path, index, key, about=about)
         except OSError:
             if not unsaved_ok:
                 raise

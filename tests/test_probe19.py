@@ -264,3 +264,22 @@ def test_long_dashed_line_is_drawn_the_same_and_cut_only_in_the_window(monkeypat
         want = rasterize(ref, map_frame_for(w, 0.5)).layers
         np.testing.assert_array_equal(got, want)
         assert got.any()
+
+
+# --- eval says when the cache holds this map's index only for another configuration ------------------
+def test_eval_names_an_index_built_ahead_with_another_configuration(tmp_path):
+    from bevclassic.cli import main
+    from bevclassic.evaluation import evaluate
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    ds = tmp_path / "ds"
+    write_dataset(ds, seed=8, samples=2, level="clean", town_size_m=600.0, query_m=64.0)
+    # built ahead with an option the eval then does not set: the eval rebuilt it without a word
+    assert main(["index", str(ds), "--set", "retriever.options.coarse_resolution=8"]) == 0
+    _, cfg = resolve("fast")
+    run = evaluate(ds, tmp_path / "r1", cfg, plots=False)
+    said = [n for n in run.notes if n.startswith("map index of maps/town.png")]
+    assert len(said) == 1 and "coarse_resolution 8.0 (this run: 4.0)" in said[0], run.notes
+    # the eval's own index is in the cache now: a second run has nothing to say
+    assert not [n for n in evaluate(ds, tmp_path / "r2", cfg, plots=False).notes if "map index" in n]

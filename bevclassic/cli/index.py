@@ -86,6 +86,7 @@ def run(args) -> int:
         keys = {m: MI.index_key(ds.path(m), ds.classes, retriever) for m in dict.fromkeys(s.map for s in ds)}
         jobs = [(m, MI.cache_file(folder, m, key), key) for m, key in keys.items()]
         load = lambda m: ds.load_map(m)  # noqa: E731
+        png_of = ds.path
         cached = tuple(out for _, out, _ in jobs)  # this run's files: kept by the pruning
     elif target.suffix.lower() == ".png":
         if not args.out:
@@ -106,6 +107,7 @@ def run(args) -> int:
 
         jobs = [(target.name, Path(args.out), MI.index_key(target, CLASSES, retriever))]
         load = lambda m: _load_map_png(target, CLASSES)  # noqa: E731
+        png_of = lambda m: target  # noqa: E731
         cached = None  # a file of the user's choosing: no cache folder, nothing pruned
     else:
         print(f"bevclassic index: error: {target} is neither a dataset folder nor a .png map", file=sys.stderr)
@@ -126,7 +128,7 @@ def run(args) -> int:
         # a cache file under the lock an eval's MapIndexStore takes: it waits and loads this file, and
         # pruning in another process leaves a file alone while it is built and saved
         index, how = MI.build_and_save(out, retriever, key, lambda: load(name), cached=cached is not None,
-                                       force=args.force)
+                                       force=args.force, about=MI.index_about(png_of(name), retriever))
         if how == "loaded":  # an eval (or another index run) built it while this one waited
             print(f"{name}: built meanwhile by another process  {out}")
             continue
