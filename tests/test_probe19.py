@@ -283,3 +283,33 @@ def test_eval_names_an_index_built_ahead_with_another_configuration(tmp_path):
     assert len(said) == 1 and "coarse_resolution 8.0 (this run: 4.0)" in said[0], run.notes
     # the eval's own index is in the cache now: a second run has nothing to say
     assert not [n for n in evaluate(ds, tmp_path / "r2", cfg, plots=False).notes if "map index" in n]
+
+
+# --- a truncated camera image is refused, not projected with grey rows ----------------------------------
+def test_truncated_camera_image_is_refused_and_an_appended_trailer_is_not(tmp_path, capfd):
+    import cv2
+
+    from bevclassic.camera.rig import read_image
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (90, 160, 3), np.uint8)
+    ok, jpg = cv2.imencode(".jpg", img)
+    ok, png = cv2.imencode(".png", img)
+    jpg, png = jpg.tobytes(), png.tobytes()
+    (tmp_path / "cut.jpg").write_bytes(jpg[:len(jpg) // 2])
+    (tmp_path / "cut.png").write_bytes(png[:len(png) // 2])
+    # OpenCV decoded the half JPEG (its lower rows grey, "Premature end of JPEG file" on the terminal)
+    for name, what in (("cut.jpg", "JPEG without its end-of-image marker"), ("cut.png", "PNG without its IEND")):
+        with pytest.raises(InputError) as e:
+            read_image(tmp_path / name, key="sensors.cameras[0].image", file_for_errors=tmp_path / "samples.jsonl",
+                       line=3)
+        assert what in e.value.reason and (e.value.line, e.value.key) == (3, "sensors.cameras[0].image")
+    assert capfd.readouterr().err == ""  # refused before the decoder, which prints
+    (tmp_path / "motion.jpg").write_bytes(jpg + b"\0\0\0\x18ftypmp42" + bytes(3000))  # a motion photo's video
+    np.testing.assert_array_equal(read_image(tmp_path / "motion.jpg"), read_image_bytes(jpg))
+
+
+def read_image_bytes(data: bytes) -> np.ndarray:
+    import cv2
+
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)

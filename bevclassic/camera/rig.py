@@ -194,6 +194,47 @@ def _decoded_size(path: Path) -> tuple[int, int] | None:
     return None if img is None else (int(img.shape[1]), int(img.shape[0]))
 
 
+def _truncated(path: Path) -> str | None:
+    """Why a PNG or JPEG is cut short (no IEND chunk / no end-of-image marker after its scan), or None.
+    OpenCV decodes a truncated JPEG without an error, the missing rows grey (and libjpeg prints
+    "Premature end of JPEG file" to the terminal), so such an image was projected into the BEV. The tail
+    is read first; a JPEG that does not end at its marker (data appended: a motion photo's video) is
+    scanned from its first scan segment."""
+    from .._io import byte_windows
+
+    with open(path, "rb") as f:
+        head = f.read(8)
+        f.seek(0, 2)
+        size = f.tell()
+        f.seek(max(0, size - 4096))
+        tail = f.read()
+    if head == b"\x89PNG\r\n\x1a\n":
+        return None if b"IEND" in tail else "a PNG without its IEND chunk: a truncated file (copy cut short?)"
+    if head[:2] != b"\xff\xd8" or tail.rstrip(b"\0\r\n ").endswith(b"\xff\xd9"):
+        return None
+    start = _first_scan(path)
+    if start is not None:
+        for window in byte_windows(path, overlap=1):  # entropy-coded data holds no FF D9: the first is the end
+            if b"\xff\xd9" in window[start:]:
+                return None
+            start = 0
+    return "a JPEG without its end-of-image marker: a truncated file (copy cut short?)"
+
+
+def _first_scan(path: Path) -> int | None:
+    """The byte offset of a JPEG's first start-of-scan segment (its segments walked by their lengths)."""
+    with open(path, "rb") as f:
+        at = 2
+        while True:
+            f.seek(at)
+            seg = f.read(4)
+            if len(seg) < 4 or seg[0] != 0xFF:
+                return None
+            if seg[1] == 0xDA:
+                return at
+            at += 2 + int.from_bytes(seg[2:4], "big")
+
+
 def _checked_header(path: Path, where: dict) -> tuple[int, int] | None:
     """(width, height) of a camera image from its header (None when not a PNG / JPEG), after the checks
     that need no decoding: the file exists, the raster limit, no EXIF orientation."""
@@ -202,6 +243,9 @@ def _checked_header(path: Path, where: dict) -> tuple[int, int] | None:
     if not path.is_file():
         raise InputError(f"image file not found: {path}", **where)
     size, orientation = _image_header(path)
+    cut = _truncated(path) if size is not None else None
+    if cut:
+        raise InputError(f"camera image {path.name} is {cut}", **where)
     if size is not None:  # BGR decode and the RGB copy: 6 bytes a pixel
         check_raster_size((size[1], size[0]), 3, 2.0, what=f"camera image {path.name}", **where)
     if orientation in _ORIENTATION:
