@@ -292,6 +292,8 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
         if problem:
             raise InputError(f"{path} {problem}", **where)
         check_raster_size((h, w), n_classes + 1, 1.0, what=f"bitmask {path}", **where)
+        if png_truncated(path):  # was "cannot decode image ... (not a PNG?)", after libpng's print
+            raise InputError(f"{path} is a PNG without its IEND chunk: a truncated file (copy cut short?)", **where)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"cannot decode image {path} (not a PNG?)", **where)
@@ -315,6 +317,15 @@ def png_ihdr(path: str | Path) -> tuple[int, int, int, int] | None:
     if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
         return None
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), head[24], head[25]
+
+
+def png_truncated(path: str | Path) -> bool:
+    """True when a PNG lacks its closing IEND chunk in its last 4 KiB: a file cut short, which the decoder
+    refuses only after libpng printed "libpng error: Read Error" to the terminal (a JPEG it even decodes)."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        f.seek(max(0, f.tell() - 4096))
+        return b"IEND" not in f.read()
 
 
 def bitmask_header_problem(depth: int, color: int) -> str | None:

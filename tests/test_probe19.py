@@ -313,3 +313,18 @@ def read_image_bytes(data: bytes) -> np.ndarray:
     import cv2
 
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def test_truncated_bitmask_png_is_named_as_truncated(tmp_path, capfd):
+    from bevclassic.raster import read_bitmask_png, write_bitmask_png
+
+    layers = np.zeros((6, 40, 50), bool)
+    layers[0, 5:30, 5:40] = True
+    write_bitmask_png(tmp_path / "q.png", layers)
+    data = (tmp_path / "q.png").read_bytes()
+    (tmp_path / "q.png").write_bytes(data[:len(data) - 30])
+    # was "cannot decode image q.png (not a PNG?)" after libpng printed "libpng error: Read Error"
+    with pytest.raises(InputError) as e:
+        read_bitmask_png(tmp_path / "q.png", 6, key="query", file_for_errors=tmp_path / "samples.jsonl", line=2)
+    assert "without its IEND chunk: a truncated file" in e.value.reason and (e.value.line, e.value.key) == (2, "query")
+    assert capfd.readouterr().err == ""

@@ -209,7 +209,9 @@ def _truncated(path: Path) -> str | None:
         f.seek(max(0, size - 4096))
         tail = f.read()
     if head == b"\x89PNG\r\n\x1a\n":
-        return None if b"IEND" in tail else "a PNG without its IEND chunk: a truncated file (copy cut short?)"
+        from ..raster import png_truncated
+
+        return "a PNG without its IEND chunk: a truncated file (copy cut short?)" if png_truncated(path) else None
     if head[:2] != b"\xff\xd8" or tail.rstrip(b"\0\r\n ").endswith(b"\xff\xd9"):
         return None
     start = _first_scan(path)
