@@ -328,3 +328,24 @@ def test_truncated_bitmask_png_is_named_as_truncated(tmp_path, capfd):
         read_bitmask_png(tmp_path / "q.png", 6, key="query", file_for_errors=tmp_path / "samples.jsonl", line=2)
     assert "without its IEND chunk: a truncated file" in e.value.reason and (e.value.line, e.value.key) == (2, "query")
     assert capfd.readouterr().err == ""
+
+
+@pytest.mark.parametrize("fmt", ["npz", "feather"])
+def test_truncated_npz_or_feather_sweep_is_one_located_error(tmp_path, fmt):
+    from bevclassic.lidar.io import read_point_cloud
+
+    xyz, inten = _sweep(2000)
+    whole = tmp_path / f"s.{fmt}"
+    if fmt == "npz":
+        np.savez(whole, xyz=xyz, intensity=inten)
+    else:
+        feather = pytest.importorskip("pyarrow.feather")
+        import pyarrow as pa
+
+        feather.write_feather(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": inten}), whole)
+    assert len(read_point_cloud(whole)) == 2000
+    cut = tmp_path / f"cut.{fmt}"
+    cut.write_bytes(whole.read_bytes()[:whole.stat().st_size // 2])
+    # npz: a zipfile.BadZipFile traceback; feather: "Not an Arrow file. If this is an Arrow IPC stream, ..."
+    with pytest.raises(InputError, match=r"cut\.(npz|feather): .*a truncated file"):
+        read_point_cloud(cut)

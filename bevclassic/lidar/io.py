@@ -25,6 +25,7 @@ So does a file that holds, or whose header promises, more than :func:`max_points
 from __future__ import annotations
 
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -243,6 +244,9 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
         xyz, inten, ring = reader(path, fmt)
     except InputError:
         raise
+    except zipfile.BadZipFile as exc:  # a traceback: np.load's zip error is none of the others
+        raise InputError(f"cannot read as {fmt}: not a whole zip archive ({exc}): a truncated file (copy cut "
+                         f"short?)", file=path) from None
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(f"cannot read as {fmt}: {exc}", file=path) from exc
     cloud = _clean(path, xyz, inten, ring, min_points)
@@ -432,7 +436,8 @@ def _npz_shape(z, name: str) -> tuple:
 
 def _read_npz(path: Path, fmt: str):
     _check_magic(path, fmt)
-    with np.load(path, allow_pickle=False) as z:
+    # the file opened here: np.load left its own handle open when the zip was cut short (BadZipFile)
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
         keys = set(z.files)
         for name in ("xyz", "intensity", "laser_number", "ring", "points"):
             if name in keys:
@@ -667,6 +672,13 @@ def _ply_points(path: Path) -> int:
 def _read_feather(path: Path, fmt: str):
     feather = require("pyarrow.feather")
     import pyarrow as pa
+
+    with open(path, "rb") as f:  # an Arrow IPC file starts and ends with ARROW1: "Not an Arrow file" of one cut
+        head = f.read(6)
+        f.seek(max(0, path.stat().st_size - 6))
+        if head == b"ARROW1" and f.read() != b"ARROW1":
+            raise InputError("an Arrow (feather v2) file without its closing ARROW1 marker: a truncated file (copy "
+                             "cut short?)", file=path)
 
     try:  # rows from the record batches' metadata (a feather v2 / Arrow IPC file), nothing read
         with pa.memory_map(str(path)) as src:
