@@ -349,3 +349,17 @@ def test_truncated_npz_or_feather_sweep_is_one_located_error(tmp_path, fmt):
     # npz: a zipfile.BadZipFile traceback; feather: "Not an Arrow file. If this is an Arrow IPC stream, ..."
     with pytest.raises(InputError, match=r"cut\.(npz|feather): .*a truncated file"):
         read_point_cloud(cut)
+
+
+@pytest.mark.parametrize("name", ["ROADS.OSM", "Roads.Osm.Gz"])
+def test_osm_file_ending_in_capitals_is_read(tmp_path, name):
+    import gzip
+
+    from bevclassic.vector.io import read_vector_map
+
+    p = tmp_path / name
+    data = _OSM.encode()
+    p.write_bytes(gzip.compress(data) if name.lower().endswith(".gz") else data)
+    # "cannot read OSM data (Could not detect file format for filename 'ROADS.OSM'.)" (a FAT drive's copy)
+    vm = read_vector_map(p)
+    assert [f.cls for f in vm.features] == ["drivable_area"] and vm.frame.startswith("osm:utm35N")

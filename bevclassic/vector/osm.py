@@ -247,7 +247,7 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
     gone = _editor_deleted(path)
     try:
-        fp = (osmium.FileProcessor(src).with_locations(node_index)
+        fp = (osmium.FileProcessor(_osmium_file(osmium, path)).with_locations(node_index)
               .with_areas(osmium.filter.KeyFilter("amenity", "parking", "highway"))
               .with_filter(osmium.filter.KeyFilter(*keys)))
         for o in fp:
@@ -417,6 +417,15 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
                     for k, n in sorted(notes.items()))
     return VectorMap(tuple(features), frame=f"osm:{proj.name}", source=src, repairs=tuple(repairs), notes=notes_t,
                      lanes=tuple(lanes_out), projection=proj)
+
+
+def _osmium_file(osmium, path: Path):
+    """The file with its format named from its ending whatever its case: libosmium reads the ending as
+    written ("Could not detect file format for filename 'ROADS.OSM'", a name copied from a FAT drive)."""
+    name = path.name.lower()
+    fmt = next((f for end, f in ((".osm.pbf", "pbf"), (".pbf", "pbf"), (".osm.bz2", "osm.bz2"),
+                                 (".osm.gz", "osm.gz"), (".osm", "osm")) if name.endswith(end)), None)
+    return osmium.io.File(str(path), fmt) if fmt is not None else str(path)
 
 
 _UNDEFINED = 2147483647  # libosmium's coordinate of a node the file does not hold
