@@ -363,3 +363,20 @@ def test_osm_file_ending_in_capitals_is_read(tmp_path, name):
     # "cannot read OSM data (Could not detect file format for filename 'ROADS.OSM'.)" (a FAT drive's copy)
     vm = read_vector_map(p)
     assert [f.cls for f in vm.features] == ["drivable_area"] and vm.frame.startswith("osm:utm35N")
+
+
+def test_float64_values_beyond_float32_are_dropped_not_made_infinite(tmp_path):
+    import warnings
+
+    from bevclassic.lidar.io import read_point_cloud
+
+    xyz, inten = _sweep(300)
+    a = np.c_[xyz, inten].astype(np.float64)
+    a[:40, 0] = 1e300   # finite as float64, inf as the cloud's float32
+    a[40:50, 3] = -1e200
+    np.save(tmp_path / "big.npy", a)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "overflow encountered in cast" was printed
+        c = read_point_cloud(tmp_path / "big.npy")
+    # was 300 points, 0 dropped, 40 of them at x = inf
+    assert (len(c), c.n_dropped) == (250, 50) and np.isfinite(c.xyz).all() and np.isfinite(c.intensity).all()

@@ -272,10 +272,13 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
     n = len(xyz)
     if n == 0:
         raise InputError("the point cloud is empty", file=path)
-    finite = np.all(np.isfinite(xyz), axis=1)
+    # finite as float32, the cloud's type: a float64 1e300 became inf there (a RuntimeWarning printed), kept
+    # as a point; NaN compares False
+    top = float(np.finfo(np.float32).max)
+    finite = np.all(np.abs(xyz) <= top, axis=1)
     if inten is not None:
         inten = np.asarray(inten, np.float64).reshape(-1)
-        ok = np.isfinite(inten)
+        ok = np.abs(inten) <= top
         if ok.any():
             finite &= ok
         else:  # a column of NaN is an intensity the sensor did not give: the points stand ("0 of N finite")
