@@ -32,7 +32,8 @@ from typing import Callable, Sequence
 
 from .errors import BevError, ConfigError, MissingExtraError
 
-__all__ = ["run_on_dask", "localize_chunk_task", "require_distributed", "check_scheduler_address"]
+__all__ = ["run_on_dask", "localize_chunk_task", "require_distributed", "check_scheduler_address",
+           "code_fingerprint"]
 
 #: the schemes a Dask scheduler listens on (distributed.comm's backends that cross processes)
 SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
@@ -91,6 +92,25 @@ def localize_chunk_task(root: str, cfg_json: str, ids: Sequence[str], allow_outs
 
     state = _state(root, cfg_json, allow_outside, run_id)
     return [_localize_one(i, state) for i in ids]
+
+
+_FINGERPRINT: list[str] = []
+
+
+def code_fingerprint() -> str:
+    """A short hash of this bevclassic's code and data files (``*.py``, ``*.json`` of the package), computed
+    once per process: the client and every worker must run the same code, or one run mixes predictions of
+    two versions (``__version__`` does not change between commits)."""
+    if not _FINGERPRINT:
+        import hashlib
+        from pathlib import Path
+
+        root = Path(__file__).resolve().parent
+        h = hashlib.sha1()
+        for f in sorted(p for ext in ("*.py", "*.json") for p in root.rglob(ext) if "__pycache__" not in p.parts):
+            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+        _FINGERPRINT.append(f"{h.hexdigest()[:12]} ({root})")
+    return _FINGERPRINT[0]
 
 
 def _can_open(root: str, allow_outside: bool = False) -> str:
@@ -155,6 +175,17 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
         except Exception as exc:  # noqa: BLE001 - e.g. bevclassic not importable on a worker
             raise BevError(f"the Dask workers at {address} cannot run bevclassic ({type(exc).__name__}: {exc}); "
                            f"install the same bevclassic on every worker") from None
+        here = code_fingerprint()
+        try:
+            codes = client.run(code_fingerprint)
+        except Exception as exc:  # noqa: BLE001 - a worker whose bevclassic has no such function: older code
+            raise BevError(f"the Dask workers at {address} run another bevclassic than this client ({type(exc).__name__}: "
+                           f"{exc}); install the same bevclassic on every worker") from None
+        other = {w: code for w, code in codes.items() if code.split()[0] != here.split()[0]}
+        if other:  # the task signature changed: "TypeError: localize_chunk_task() takes from 3 to 4 ..." after retries
+            w, code = next(iter(other.items()))
+            raise BevError(f"{len(other)} Dask worker(s) run other bevclassic code than this client (code {code} on "
+                           f"{w}; here {here}); install the same bevclassic on every worker")
         bad = {w: why for w, why in answers.items() if why}
         if bad:
             w, why = next(iter(bad.items()))

@@ -380,3 +380,53 @@ def test_float64_values_beyond_float32_are_dropped_not_made_infinite(tmp_path):
         c = read_point_cloud(tmp_path / "big.npy")
     # was 300 points, 0 dropped, 40 of them at x = inf
     assert (len(c), c.n_dropped) == (250, 50) and np.isfinite(c.xyz).all() and np.isfinite(c.intensity).all()
+
+
+def test_dask_workers_running_other_code_are_refused_before_any_task(tmp_path):
+    """A worker started from another checkout (the same __version__): every task failed after its retries with
+    "TypeError: localize_chunk_task() takes from 3 to 4 positional arguments but 5 were given"; a change that keeps
+    the signature would have mixed two versions' predictions in one run."""
+    pytest.importorskip("distributed", reason="the dist extra (dask[distributed]) is not installed")
+    import shutil
+    import socket
+    import subprocess
+    import sys
+
+    from bevclassic.errors import BevError
+    from bevclassic.evaluation import evaluate
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    repo = Path(__file__).resolve().parents[1]
+    other = tmp_path / "other"
+    shutil.copytree(repo / "bevclassic", other / "bevclassic", ignore=shutil.ignore_patterns("__pycache__"))
+    with open(other / "bevclassic" / "metrics.py", "a") as f:
+        f.write("\n# another commit\n")
+
+    def port():
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    exe = Path(sys.executable).with_name("dask")
+    dask = [str(exe)] if exe.exists() else [sys.executable, "-m", "dask"]
+    address = f"tcp://127.0.0.1:{port()}"
+    env = dict(os.environ, PYTHONPATH=str(other))
+    log = open(tmp_path / "dask.log", "wb")
+    procs = [subprocess.Popen(dask + ["scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
+                                      "--no-dashboard"], env=env, stdout=log, stderr=subprocess.STDOUT)]
+    try:
+        procs.append(subprocess.Popen(dask + ["worker", address, "--nworkers", "1", "--nthreads", "1", "--no-nanny",
+                                              "--no-dashboard", "--host", "127.0.0.1"], env=env, stdout=log,
+                                      stderr=subprocess.STDOUT))
+        write_dataset(tmp_path / "ds", seed=8, samples=2, level="clean", town_size_m=600.0, query_m=60.0)
+        _, cfg = resolve("fast")
+        with pytest.raises(BevError, match=r"1 Dask worker\(s\) run other bevclassic code than this client"):
+            evaluate(tmp_path / "ds", tmp_path / "r", cfg, plots=False, scheduler=address)
+        assert not (tmp_path / "r" / "predictions.jsonl").read_text()  # no task was sent
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait(30)
+        log.close()
