@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -430,3 +431,30 @@ def test_dask_workers_running_other_code_are_refused_before_any_task(tmp_path):
         for p in procs:
             p.wait(30)
         log.close()
+
+
+# --- lidar BEV options whose size is a kernel, a window or a pass count are bounded ------------------------
+@pytest.mark.parametrize("option, value, allowed", [
+    ("markings.range_bin_m", 0, "in (0, inf)"),            # a "negative dimensions are not allowed" traceback
+    ("close_px", 10 ** 6, "in [0, 256]"),                  # a closing disc of 58 TiB
+    ("markings.road_margin_px", 10 ** 6, "in [0, 256]"),   # a dilation kernel of 3.6 TiB
+    ("markings.crossing_window_px", 10 ** 6, "in [1, 256]"),  # 113 s and 2.1 GB in a box filter
+    ("march.azimuth_fill_bins", 10 ** 9, "in [0, 512]"),   # rolled on for minutes
+    ("march.level_passes", 10 ** 6, "in [1, 20]"),         # a whole march each
+    ("ground.iterations", 10 ** 8, "in [0, 50]"),
+    ("ground.smooth_cells", 1e9, "in [0, 64]"),            # a 119 GiB kernel
+    ("march.level_smooth_m", 1e9, "in [0, 1000]"),         # a 30 GiB kernel
+])
+def test_lidar_bev_size_options_are_bounded(option, value, allowed):
+    from bevclassic.config import from_mapping
+    from bevclassic.errors import ConfigError
+    from bevclassic.segmentation.lidar import LidarSegmenter
+
+    nested: dict = {}
+    *path, last = ["bev", *option.split(".")]
+    at = nested
+    for k in path:
+        at = at.setdefault(k, {})
+    at[last] = value
+    with pytest.raises(ConfigError, match=rf"bev\.{option}: .* is out of range \(allowed: {re.escape(allowed)}\)"):
+        from_mapping(LidarSegmenter.Config, nested)

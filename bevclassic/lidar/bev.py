@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import option
 from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, BEVRaster
 from ._cells import at_points, cell_index
@@ -68,7 +69,7 @@ class LidarBEVConfig:
     walls_valid: bool = False
     wall_max_m: float = 8.0
     #: radius (pixels) of the closing that fills small gaps of the road and validity masks
-    close_px: int = 2
+    close_px: int = option(2, ge=0, le=256)  # a closing disc: 10^6 asked for 58 TiB
     #: sensor origin(s) in the ego frame when the cloud does not carry them, metres
     default_origin_xy: tuple[float, float] = (0.0, 0.0)
     #: accumulated sweeps: "per_sweep" builds each sweep's BEV in its own ego frame (its own

@@ -42,8 +42,8 @@ class GroundConfig:
     low_percentile: float = 15.0
     #: a cell more than this above its smoothed neighbourhood is not ground, metres
     reject_m: float = 0.25
-    #: Gaussian smoothing of the surface, in cells
-    smooth_cells: float = 1.0
+    #: Gaussian smoothing of the surface, in cells (bounded: 1e9 asked for a 119 GiB kernel)
+    smooth_cells: float = option(1.0, ge=0, le=64)
     #: points within this of the surface are ground returns, metres
     ground_tol_m: float = 0.2
     #: ground rises at most this much per metre away from the vehicle (a cell's candidate may
@@ -52,7 +52,8 @@ class GroundConfig:
     #: over an occluder (a block of such cells lifts its own smoothed neighbourhood, so the
     #: ``reject_m`` test alone keeps it); 0 disables
     max_slope: float = 0.15
-    iterations: int = 3
+    #: surface refits (bounded: 10^8 ran on for minutes, each a full smoothing)
+    iterations: int = option(3, ge=0, le=50)
     seed: int = 0
 
 

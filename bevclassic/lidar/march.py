@@ -38,11 +38,12 @@ class MarchConfig:
     lane_half_width_m: float = 1.0
     #: marches: the second and later ones measure levels against a surface fitted to the
     #: road returns of the previous one
-    level_passes: int = 1
+    level_passes: int = option(1, ge=1, le=20)  # each pass a whole march: 10^6 ran on for minutes
     #: smoothing of that road surface, metres
     road_surface_sigma_m: float = 3.0
-    #: smoothing of the ground surface that the road level is measured against, metres
-    level_smooth_m: float = 8.0
+    #: smoothing of the ground surface that the road level is measured against, metres (bounded: 1e9 asked
+    #: for a 30 GiB kernel; the ground grid spans ``ground.extent_m``)
+    level_smooth_m: float = option(8.0, ge=0, le=1000)
     #: that reference: "smooth" (Gaussian of the ground surface) or "low" (the Gaussian plus
     #: the lowest residual to it within ``level_smooth_m``: follows slopes and crossfall like
     #: the Gaussian, but next to raised ground it stays at road level, so a curb step into
@@ -50,7 +51,7 @@ class MarchConfig:
     level_reference: str = "smooth"
     #: polar bins without ground returns borrow the level of returns this many azimuth bins
     #: away at the same range (rings are sampled more sparsely than the bins)
-    azimuth_fill_bins: int = 0
+    azimuth_fill_bins: int = option(0, ge=0, le=512)  # half of n_azimuth's default; 10^9 rolled for minutes
     #: with a curb detection between two returns, this fraction of a curb step is enough
     curb_hint_factor: float = 0.5
     #: ... but never less than this (real returns are noisy at the 2-3 cm level), metres

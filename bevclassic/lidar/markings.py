@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import option
 from ..geometry import EgoFrame
 from .ground import cell_percentile
 from .io import PointCloud
@@ -28,16 +29,16 @@ class MarkingConfig:
     """Options of the marking detector."""
 
     #: range bins of the per-laser normalisation, metres
-    range_bin_m: float = 5.0
+    range_bin_m: float = option(5.0, gt=0)  # 0: "negative dimensions are not allowed" traceback
     #: a ground return this many robust sigmas above its laser/range median is paint
     paint_sigma: float = 6.0
     #: ... and at least this many times the median intensity
     paint_ratio: float = 3.0
     #: paint is searched this far (pixels) around the road found by the geometry, which
     #: misses some road (markings are on the road, not on sidewalks far from it)
-    road_margin_px: int = 2
+    road_margin_px: int = option(2, ge=0, le=256)  # a dilation kernel: 10^6 asked for 3.6 TiB
     #: dense-paint window (pixels) and density for crossings
-    crossing_window_px: int = 7
+    crossing_window_px: int = option(7, ge=1, le=256)  # a box filter: 10^6 ran 113 s, 2.1 GB
     crossing_density: float = 0.3
     crossing_min_px: int = 25
     #: a crossing holds at least this many separate paint blobs, and paint covers at most
