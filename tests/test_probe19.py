@@ -458,3 +458,22 @@ def test_lidar_bev_size_options_are_bounded(option, value, allowed):
     at[last] = value
     with pytest.raises(ConfigError, match=rf"bev\.{option}: .* is out of range \(allowed: {re.escape(allowed)}\)"):
         from_mapping(LidarSegmenter.Config, nested)
+
+
+@pytest.mark.parametrize("option, value, allowed", [
+    ("segment.smooth_sigma_m", 1e9, "in [0, 10]"),         # a Gaussian that grew to 21 GB before it was killed
+    ("segment.tophat_width_m", 1e9, "in [0, 50]"),         # "TypeError: Can't parse 'ksize'" tracebacks
+    ("segment.road_close_m", 1e9, "in [0, 50]"),
+    ("segment.walkway_max_gap_m", 1e9, "in [0, 50]"),
+    ("segment.marking_road_margin_m", 1e9, "in [0, 50]"),
+    ("segment.crossing_link_m", 1e9, "in [0, 50]"),
+    ("ipm.occupied_dilate_px", 10 ** 6, "in [0, 256]"),    # a 3.6 TiB dilation kernel
+])
+def test_camera_kernel_options_are_bounded(option, value, allowed):
+    from bevclassic.config import from_mapping
+    from bevclassic.errors import ConfigError
+    from bevclassic.segmentation.fusion import FusionSegmenter
+
+    group, name = option.split(".")
+    with pytest.raises(ConfigError, match=rf"camera\.{option}: .* is out of range \(allowed: {re.escape(allowed)}\)"):
+        from_mapping(FusionSegmenter.Config, {"camera": {group: {name: value}}})

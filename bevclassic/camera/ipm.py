@@ -78,7 +78,7 @@ class IPMConfig:
     ego_box_m: tuple[float, float, float, float] = (-1.0, -1.0, 3.6, 1.0)
     ego_height_m: float = 0.9
     shadow_step_m: float = option(0.5, gt=0)
-    occupied_dilate_px: int = 1
+    occupied_dilate_px: int = option(1, ge=0, le=256)  # a dilation kernel: 10^6 asked for 3.6 TiB
     min_luminance: float = 0.05
 
     def __post_init__(self):

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import option
 from ..geometry import EgoFrame
 from ..raster import BEVRaster
 from .ipm import IPMResult, block_reduce, ego_box_mask
@@ -83,8 +84,10 @@ class SegmentConfig:
     walkway_min_area_m2 : smaller components are dropped (paint, smeared poles).
     """
 
-    smooth_sigma_m: float = 0.06
-    tophat_width_m: float = 1.2
+    # metres that become a kernel on the mosaic: bounded (smooth_sigma_m=1e9 grew to 21 GB in a Gaussian; the
+    # others raised "Can't parse 'ksize'" TypeErrors); the BEV is 100 m across
+    smooth_sigma_m: float = option(0.06, ge=0, le=10)
+    tophat_width_m: float = option(1.2, ge=0, le=50)
     tophat_k: float = 5.0
     tophat_min: float = 6.0
     white_max_chroma: float = 22.0
@@ -96,7 +99,7 @@ class SegmentConfig:
     stripe_min_width_m: float = 0.25
     stripe_max_width_m: float = 1.2
     crossing_min_stripes: int = 3
-    crossing_link_m: float = 1.5
+    crossing_link_m: float = option(1.5, ge=0, le=50)
     crossing_patch_min_width_m: float = 1.5
     crossing_patch_fill: float = 0.45
     stop_min_length_m: float = 2.0
@@ -111,9 +114,9 @@ class SegmentConfig:
     road_texture_max: float = 12.0
     road_mode_halfwidth: float = 8.0
     road_min_area_m2: float = 40.0
-    road_close_m: float = 1.0
+    road_close_m: float = option(1.0, ge=0, le=50)
     marking_full_fraction: float = 0.25
-    marking_road_margin_m: float = 1.0
+    marking_road_margin_m: float = option(1.0, ge=0, le=50)
     marking_on_road_fraction: float = 0.6
     radial_reject_m: float = 0.8
     radial_min_length_m: float = 3.0
@@ -123,7 +126,7 @@ class SegmentConfig:
     walkway_max_chroma: float = 12.0
     walkway_chroma_fraction: float = 0.4
     walkway_min_chroma: float = 4.0
-    walkway_max_gap_m: float = 3.0
+    walkway_max_gap_m: float = option(3.0, ge=0, le=50)
     walkway_min_area_m2: float = 4.0
 
 
