@@ -62,7 +62,7 @@ def test_nan_and_negative_stage_options_are_refused_naming_key_and_range(tmp_pat
         assert main(["eval", str(ds), "--out", str(out), "--quiet",
                      "--set", f"retriever.options.edge_sigma_m={value}"]) == 2
         err = capsys.readouterr().err
-        assert f"retriever[pyramid].edge_sigma_m: {shown} is out of range (allowed: in [0, inf))" in err, err
+        assert f"retriever[pyramid].edge_sigma_m: {shown} is out of range (allowed: in [0, 50])" in err, err
         assert not (out / "config.json").exists()  # NaN never reaches config.json
 
 
@@ -138,7 +138,7 @@ def test_plugins_lists_each_options_range(capsys):
     from bevclassic.registry import describe
 
     pyramid = next(r for r in describe("retriever") if r["name"] == "pyramid")
-    assert pyramid["ranges"]["edge_sigma_m"] == "in [0, inf)" and pyramid["ranges"]["coarse_resolution"] == "in (0, inf)"
+    assert pyramid["ranges"]["edge_sigma_m"] == "in [0, 50]" and pyramid["ranges"]["coarse_resolution"] == "in (0, inf)"
     lidar = next(r for r in describe("segmenter") if r["name"] == "lidar")
     assert lidar["ranges"]["bev.ground.plane_iterations"] == "in [1, inf)"  # 0 iterations is refused (probe15)
     assert main(["plugins"]) == 0

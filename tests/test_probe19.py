@@ -477,3 +477,21 @@ def test_camera_kernel_options_are_bounded(option, value, allowed):
     group, name = option.split(".")
     with pytest.raises(ConfigError, match=rf"camera\.{option}: .* is out of range \(allowed: {re.escape(allowed)}\)"):
         from_mapping(FusionSegmenter.Config, {"camera": {group: {name: value}}})
+
+
+@pytest.mark.parametrize("retriever, option, value, allowed", [
+    ("pyramid", "edge_sigma_m", 1e9, "in [0, 50]"),          # grew to 22 GB over 4 minutes
+    ("pyramid", "coarse_edge_sigma_m", 1e9, "in [0, 50]"),
+    ("pyramid", "fine_search_m", 1e9, "in [0, 1000]"),       # every sample an error row ("array is too big")
+    ("pyramid", "nms_radius_m", 1e9, "in [0, 1000]"),        # MemoryError: 3.47 EiB
+    ("pyramid", "radius_m", 1e9, "in (0, 1000]"),
+    ("correlation", "edge_sigma_m", 1e9, "in [0, 50]"),
+])
+def test_retriever_search_and_softening_options_are_bounded(retriever, option, value, allowed):
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    _, cfg = resolve("fast", {f"retriever.name": retriever, f"retriever.options.{option}": value})
+    with pytest.raises(ConfigError, match=rf"{option}: .* is out of range \(allowed: {re.escape(allowed)}\)"):
+        Localizer(cfg)

@@ -110,6 +110,10 @@ def build_candidates(entries, cell_scores: np.ndarray, *, max_candidates: int, d
 #: ``coarse_rotations``): it keeps a window-sized surface per heading (~0.47 MB each on a 500 m
 #: window: 2880 took 1.5 GB); 720 is 0.5 deg
 MAX_ROTATIONS = 720
+#: the largest search / disc radius and boundary softening, metres: a canvas or a kernel grows with them
+#: (edge_sigma_m=1e9 grew to 22 GB over 4 minutes; a search of 1e9 m failed every sample, MemoryError)
+MAX_SEARCH_M = 1000.0
+MAX_EDGE_SIGMA_M = 50.0
 
 
 @register("retriever", "correlation")
@@ -125,9 +129,9 @@ class CorrelationRetriever:
         #: channel -> weight; "a+b" is a union of classes, "edge:a" the softened boundary of a
         channels: dict[str, float] = field(default_factory=default_channels)
         #: Gaussian softening of boundary channels, metres
-        edge_sigma_m: float = 1.5
+        edge_sigma_m: float = option(1.5, ge=0, le=MAX_EDGE_SIGMA_M)
         #: disc of the query that is correlated, metres (the query's half extent)
-        radius_m: float = option(50.0, gt=0.0)
+        radius_m: float = option(50.0, gt=0.0, le=MAX_SEARCH_M)
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: marking-only channels are correlated within the query's farthest observed

@@ -74,7 +74,7 @@ from . import places as P
 from .place_search import PlaceSearch
 from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rspectrum
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
-from .correlation import MAX_ROTATIONS, build_candidates, default_channels
+from .correlation import MAX_EDGE_SIGMA_M, MAX_ROTATIONS, MAX_SEARCH_M, build_candidates, default_channels
 
 __all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex"]
 
@@ -271,17 +271,17 @@ class PyramidRetriever:
         fine_span_deg: float = 5.0
         fine_step_deg: float = 2.5
         #: fine translation search, +- metres around each coarse peak
-        fine_search_m: float = 4.0
+        fine_search_m: float = option(4.0, ge=0, le=MAX_SEARCH_M)
         #: the best ``fine_wide_pairs`` pairs (by coarse score) are searched over
         #: +-``fine_wide_search_m`` instead (a truth 5-8 m from its coarse peak); 0: off
         fine_wide_pairs: int = 0
-        fine_wide_search_m: float = 8.0
+        fine_wide_search_m: float = option(8.0, ge=0, le=MAX_SEARCH_M)
         #: centre the fine search on the coarse peak refined by parabola (sub-cell of 4 m)
         coarse_subpixel: bool = False
         #: coarse peaks kept (with ``headings_per_peak`` headings each); ``max_pairs`` of those pairs are
         #: refined (both chosen in ``eval/results/retrieval_notes.md``)
         peaks: int = 40
-        nms_radius_m: float = 12.0
+        nms_radius_m: float = option(12.0, ge=0, le=MAX_SEARCH_M)
         headings_per_peak: int = 2
         heading_separation_deg: float = 30.0
         #: most (peak, heading) pairs refined, best coarse scores first
@@ -299,9 +299,9 @@ class PyramidRetriever:
         final_resolution: float = 1.0
         final_span_deg: float = 2.0
         final_step_deg: float = 1.0
-        final_search_m: float = 2.0
+        final_search_m: float = option(2.0, ge=0, le=MAX_SEARCH_M)
         final_separation_m: float = 8.0
-        final_edge_sigma_m: float = 1.5
+        final_edge_sigma_m: float = option(1.5, ge=0, le=MAX_EDGE_SIGMA_M)
         #: when the fine stage's margin is at least this already, only the best
         #: ``final_places_confident`` places are searched again (0: none; it still sharpens
         #: the pose, which decides the cell near a cell boundary)
@@ -309,11 +309,11 @@ class PyramidRetriever:
         final_places_confident: int = 1
         channels: dict[str, float] = field(default_factory=default_channels)
         #: boundary softening at the fine level (sharp: it ranks the final hypotheses)
-        edge_sigma_m: float = 1.5
+        edge_sigma_m: float = option(1.5, ge=0, le=MAX_EDGE_SIGMA_M)
         #: boundary softening at the coarse level (wide: a 4 m / 10 deg lattice must not
         #: step over the true peak)
-        coarse_edge_sigma_m: float = 3.0
-        radius_m: float = option(50.0, gt=0.0)
+        coarse_edge_sigma_m: float = option(3.0, ge=0, le=MAX_EDGE_SIGMA_M)
+        radius_m: float = option(50.0, gt=0.0, le=MAX_SEARCH_M)
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: floor of the local map spread in the coarse whitening (avoids amplifying noise)
@@ -343,7 +343,7 @@ class PyramidRetriever:
         #: (eval/results/city_scale_notes.md, "Session 14, lead")
         place_candidates: int = option(500, ge=1)
         place_separation_m: float = option(24.0, gt=0.0)
-        place_search_m: float = 8.0
+        place_search_m: float = option(8.0, ge=0, le=MAX_SEARCH_M)
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
         #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 2000 of a
         #: 25 km^2 map's ~390,000 shortlisted 716-800 of the 800 places 20,000 do and kept every R@1m
@@ -379,11 +379,11 @@ class PyramidRetriever:
         #: reaches the pairs past them anyway, and a confident one rarely needs them; "Session 12,
         #: adapt12" and "Session 13, lead" in eval/results/city_scale_notes.md)
         place_rescore_pairs: int = option(100, ge=0)
-        place_rescore_m: float = option(2.0, ge=0.0)
+        place_rescore_m: float = option(2.0, ge=0.0, le=MAX_SEARCH_M)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
         #: the rescored pairs already sit at the fine level's best pose: the refine searches them
         #: over +-``place_refine_search_m`` instead of +-``fine_search_m``
-        place_refine_search_m: float = option(4.0, ge=0.0)
+        place_refine_search_m: float = option(4.0, ge=0.0, le=MAX_SEARCH_M)
         #: ``fine_min_coarse_ratio`` for the rescored pairs: their 2 m NCC scores lie closer together
         #: than coarse scores, so the window's ratio would search nearly all of them, while no query
         #: of the tuning towns was found from a pair below this fraction of the best; the pairs not
