@@ -354,9 +354,9 @@ def test_a_lidar_history_entry_whose_format_cannot_be_told_is_a_validate_error(t
     ("aligner", "orb", "min_inliers", "in [3, inf)", 3),
     ("aligner", "ecc", "iterations", "in [1, inf)", 1),
     ("aligner", "ecc", "gauss_filter", "in [1, inf)", 1),
-    ("retriever", "correlation", "radius_m", "in (0, inf)", 10.0),
+    ("retriever", "correlation", "radius_m", "in (0, 1000]", 10.0),  # bounded in session 19 (probe19)
     ("retriever", "descriptors", "radius_m", "in (0, inf)", 10.0),
-    ("retriever", "pyramid", "radius_m", "in (0, inf)", 10.0),
+    ("retriever", "pyramid", "radius_m", "in (0, 1000]", 10.0),
     ("retriever", "pyramid", "max_pairs", "in [1, inf)", 1),
     ("retriever", "pyramid", "place_stride_m", "in (0, inf)", 0.5),
     ("retriever", "pyramid", "place_candidates", "in [1, inf)", 1),
