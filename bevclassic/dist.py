@@ -179,8 +179,8 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
         try:
             codes = client.run(code_fingerprint)
         except Exception as exc:  # noqa: BLE001 - a worker whose bevclassic has no such function: older code
-            raise BevError(f"the Dask workers at {address} run another bevclassic than this client ({type(exc).__name__}: "
-                           f"{exc}); install the same bevclassic on every worker") from None
+            raise BevError(f"the Dask workers at {address} run another bevclassic than this client "
+                           f"({type(exc).__name__}: {exc}); install the same bevclassic on every worker") from None
         other = {w: code for w, code in codes.items() if code.split()[0] != here.split()[0]}
         if other:  # the task signature changed: "TypeError: localize_chunk_task() takes from 3 to 4 ..." after retries
             w, code = next(iter(other.items()))
