@@ -107,9 +107,13 @@ def check_raster_size(shape: Sequence[int], channels: int = 1, bytes_per_value: 
     n = float(h) * float(w) * max(int(channels), 1) * float(bytes_per_value)
     limit = max_raster_mb()
     if n > limit * 2 ** 20:
-        size = f"{n / 2 ** 30:.2f} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.1f} MiB"
+        size = (f"{n / 2 ** 30:.3g} GiB" if n >= 2 ** 40 else f"{n / 2 ** 30:.2f} GiB" if n >= 2 ** 30
+                else f"{n / 2 ** 20:.1f} MiB")
+        size = size if math.isfinite(n) else "far more than any memory holds"
+        # --res 1e-300 wrote two 300-digit pixel counts and "about inf GiB"
+        px = " x ".join(str(v) if v < 10 ** 9 else f"{float(v):.3g}" for v in (w, h))
         raise RasterTooLargeError(
-            f"{what} would be {w} x {h} px x {channels} layer(s), about {size}, above the "
+            f"{what} would be {px} px x {channels} layer(s), about {size}, above the "
             f"{limit:g} MiB raster limit; use a smaller window or a coarser resolution, or "
             f"{RAISE_LIMIT_HINT}", file=file, line=line, key=key)
     return int(n)
@@ -288,6 +292,8 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
         if problem:
             raise InputError(f"{path} {problem}", **where)
         check_raster_size((h, w), n_classes + 1, 1.0, what=f"bitmask {path}", **where)
+        if png_truncated(path):  # was "cannot decode image ... (not a PNG?)", after libpng's print
+            raise InputError(f"{path} is a PNG without its IEND chunk: a truncated file (copy cut short?)", **where)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"cannot decode image {path} (not a PNG?)", **where)
@@ -311,6 +317,15 @@ def png_ihdr(path: str | Path) -> tuple[int, int, int, int] | None:
     if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
         return None
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"), head[24], head[25]
+
+
+def png_truncated(path: str | Path) -> bool:
+    """True when a PNG lacks its closing IEND chunk in its last 4 KiB: a file cut short, which the decoder
+    refuses only after libpng printed "libpng error: Read Error" to the terminal (a JPEG it even decodes)."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        f.seek(max(0, f.tell() - 4096))
+        return b"IEND" not in f.read()
 
 
 def bitmask_header_problem(depth: int, color: int) -> str | None:
