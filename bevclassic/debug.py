@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from ._io import atomic_write_text, check_own_folder, own_folder_lock, remove_stale, writing_own_folder
+from . import integrity
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, fit, heat,
@@ -353,7 +354,7 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
         err = {"position_m": result.pose.distance(truth),
                "heading_deg": math.degrees(result.pose.yaw_error(truth))}
     true_cell = grid.cell_of(truth.xy) if truth is not None and grid.contains(truth.xy) else None
-    rated = localizer.config.calibration != "none"
+    rated = integrity.estimates_p_2m(localizer.config)
     bundle = {
         "sample": sample_id,
         "config": config_record if config_record is not None else localizer.config.to_mapping(),

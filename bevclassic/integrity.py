@@ -65,7 +65,7 @@ from .errors import ConfigError
 from .geometry import Pose2D, wrap_angle
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
-           "uncalibrated_reason", "table_paths", "family_of", "load_model", "fit_model", "best_pose",
+           "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "load_model", "fit_model", "best_pose",
            "CALIBRATION_DIR", "AreaCorrection", "load_area_correction", "search_scale", "WINDOW_KM2"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "calibration"
@@ -603,12 +603,19 @@ def _load(path: str, stamp: tuple[int, int] | None = None) -> P2MModel:
     return P2MModel.from_dict(load_config_json(p), where=str(p))
 
 
+def estimates_p_2m(config) -> bool:
+    """Whether a localizer configuration (a ``LocalizerConfig`` or its mapping, as config.json holds
+    it) estimates p_2m: every ``calibration`` but ``none``, under which p_2m is not written."""
+    name = config.get("calibration", "auto") if isinstance(config, Mapping) else config.calibration
+    return name != "none"
+
+
 def table_paths(config) -> tuple[Path | None, Path | None]:
     """(the p_2m table, the area correction) files a localizer configuration uses: the family's
     committed pair for ``auto``, the named table alone (used as it is) for a path, none for ``none``."""
-    name = config.calibration
-    if name == "none":
+    if not estimates_p_2m(config):
         return None, None
+    name = config.calibration
     if name == "auto":
         fam = family_of(config)
         return CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"

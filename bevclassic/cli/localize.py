@@ -24,6 +24,7 @@ def run(args) -> int:
     check_out_dir(args.out)  # before any work
     check_own_folder(args.out, "bundle.json", "localize bundle")
     from ..config import parse_overrides
+    from ..integrity import estimates_p_2m
     from ..dataset import Dataset
     from ..debug import write_bundle
     from ..errors import ConfigError
@@ -45,7 +46,7 @@ def run(args) -> int:
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
     # calibration none estimates no p_2m: "REJECT p_2m 0.000" would read as a confident rejection
-    unrated = loc.config.calibration == "none"
+    unrated = not estimates_p_2m(loc.config)
     decision = "UNRATED" if unrated else ("ACCEPT" if b["accept"] else "REJECT")
     p_text = "no p_2m (calibration none)" if unrated else f"p_2m {b['p_2m']:.3f}"
     from ..integrity import uncalibrated_reason
