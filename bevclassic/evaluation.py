@@ -176,9 +176,13 @@ def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False) -> 
     return {"dataset": Dataset(dataset_dir, allow_outside=allow_outside), "localizer": Localizer(config)}
 
 
-def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False) -> None:
+def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> None:
+    """This process's dataset and localizer (``localizer``: one the caller built for ``config``)."""
     _STATE.clear()
-    _STATE.update(_open_state(dataset_dir, config, allow_outside))
+    if localizer is None:
+        _STATE.update(_open_state(dataset_dir, config, allow_outside))
+    else:
+        _STATE.update(dataset=Dataset(dataset_dir, allow_outside=allow_outside), localizer=localizer)
 
 
 def _init_worker(dataset_dir: str, config: dict, parent_pid: int, allow_outside: bool = False,
@@ -220,9 +224,11 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
     state = _STATE if state is None else state
     ds: Dataset = state["dataset"]
     loc = state["localizer"]
+    from .integrity import estimates_p_2m
+
     t0, c0 = time.perf_counter(), time.process_time()
     # calibration "none": p_2m stays 0 in the result, which the lines wrote as a probability (ECE 0.8)
-    calibrated = loc.config.calibration != "none"
+    calibrated = estimates_p_2m(loc.config)
     try:
         sample = ds[sample_id]
         result = loc.localize_sample(ds, sample)
@@ -424,7 +430,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     if isinstance(dataset_dir, Dataset):
         allow_outside_paths = allow_outside_paths or dataset_dir.allow_outside
         dataset_dir = dataset_dir.root
-    if isinstance(config, Localizer):
+    # a Localizer given is the one an in-process run localizes with (the demo builds one to check its
+    # preset; it was built twice more here)
+    given = config if isinstance(config, Localizer) else None
+    if given is not None:
         config = config.config.to_mapping()
     if not isinstance(plots, bool):  # plots="no" drew them
         raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
@@ -436,7 +445,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     from .mapindex import supports_map_index
 
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
-    retriever = Localizer(cfg).retriever
+    retriever = (given if given is not None else Localizer(cfg)).retriever
     map_indexed = supports_map_index(retriever)
     # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 0):
@@ -531,7 +540,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                 run_on_dask(scheduler, str(ds.root.resolve()), cfg, ids, writer, on_result,
                             allow_outside=ds.allow_outside)
             elif workers <= 1 or len(ids) <= 1:
-                _init_state(str(ds.root), cfg, ds.allow_outside)
+                _init_state(str(ds.root), cfg, ds.allow_outside, localizer=given)
                 try:
                     for sid in ids:
                         pred = _localize_one(sid)
@@ -754,9 +763,10 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
                new: int = 0) -> list[Path]:
     """Write metrics.json, report.md and plots for a run folder from its predictions."""
     from . import metrics as M
+    from .integrity import estimates_p_2m
     from .report import write_report
 
-    if config.get("calibration") == "none":
+    if not estimates_p_2m(config):
         # no p_2m was estimated: lines an older version wrote with "p_2m": 0.0 (and every line from
         # now on, without one) score no integrity metrics
         import dataclasses
@@ -765,9 +775,9 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
     metrics, per_sample = M.score(ds, preds, ids=ids)
     metrics["preset"] = label
     metrics["frames"] = config.get("frames", 1)
-    # what top-1x1 / top-3x3 are measured on (the report sets them beside the paper's 50 m cells)
-    metrics["grid"] = ({"cell_m": ds.header.cell_m} if ds.header.cell_m is not None
-                       else {"grid_cells": ds.header.grid_cells})
+    # what top-1x1 / top-3x3 are measured on, and the cells' size over the scored samples (the report
+    # sets them beside the paper's 50 m cells; eval-compare notes runs on different grids)
+    metrics["grid"] = ds.grid_record(ids)
     used: dict[int, int] = {}  # frames each sample was localized with (its history may be shorter)
     for i in ids:
         n = preds[i].extra.get("frames") if i in preds else None

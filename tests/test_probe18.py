@@ -163,7 +163,7 @@ def test_the_report_names_the_grid_its_top1_is_measured_on(tmp_path):
     root = tmp_path / "d"
     _hand_made(root)
     run = bc.evaluate(root, tmp_path / "r", plots=False)
-    assert run.metrics["grid"] == {"grid_cells": 10}
+    assert run.metrics["grid"] == {"grid_cells": 10, "cell_edge_m": [20.0, 30.0]}  # the size, from the run's samples
     text = (tmp_path / "r" / "report.md").read_text()
     assert "Each window cut into 10 x 10 cells of 20-30 m (dataset.json grid_cells)" in text  # 200 m and 300 m x 200 m
     head = json.loads((root / "dataset.json").read_text())
@@ -171,7 +171,7 @@ def test_the_report_names_the_grid_its_top1_is_measured_on(tmp_path):
     head["cell_m"] = 100  # the 300 m x 200 m map: 2 x 3 cells, set beside the paper's 50 m ones without a word
     (root / "dataset.json").write_text(json.dumps(head))
     run = bc.evaluate(root, tmp_path / "r100", plots=False)
-    assert json.loads((tmp_path / "r100" / "metrics.json").read_text())["grid"] == {"cell_m": 100.0}
+    assert json.loads((tmp_path / "r100" / "metrics.json").read_text())["grid"] == {"cell_m": 100.0, "cell_edge_m": [100.0, 100.0]}
     assert "Cells of 100 m (dataset.json cell_m)" in (tmp_path / "r100" / "report.md").read_text()
 
 

@@ -204,8 +204,9 @@ def test_json_on_a_defect_prints_an_object_beside_the_traceback(tmp_path, capsys
 
 # --- demo builds its localizer once --------------------------------------------------------------
 def test_demo_builds_its_localizer_once(tmp_path, monkeypatch):
-    """The demo built one Localizer to check the preset and another for the bundle (each building every
-    stage); now the checked one is passed through (to evaluate, which takes one, and to the bundle)."""
+    """The demo built one Localizer to check the preset and another for the bundle, and evaluate two
+    more of the one it was given (each building every stage); now the checked one is passed through:
+    to evaluate, whose in-process run localizes with it, and to the bundle."""
     import inspect
 
     from bevclassic.cli import main
@@ -214,15 +215,13 @@ def test_demo_builds_its_localizer_once(tmp_path, monkeypatch):
     real, built_by_demo = Localizer.__init__, []
 
     def counting(self, *a, **k):
-        caller = inspect.stack(context=0)[1].filename
-        if caller.endswith("demo.py"):
-            built_by_demo.append(caller)
+        built_by_demo.append(inspect.stack(context=0)[1].filename)
         real(self, *a, **k)
 
     monkeypatch.setattr(Localizer, "__init__", counting)
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--samples", "2", "--workers", "1", "-q"]) == 0
-    assert len(built_by_demo) == 1
+    assert len(built_by_demo) == 1, built_by_demo
     bundle = json.loads((out / "localize" / "bundle.json").read_text())
     run = json.loads((out / "eval" / "config.json").read_text())
     assert bundle["config"]["localizer"] == run["localizer"]  # the one config, in both
@@ -278,3 +277,28 @@ def test_localization_result_repr_is_short_and_says_the_answer(tmp_path):
     rows, cols = res.retrieval.cell_scores.shape
     assert f"on {rows}x{cols} cells" in text and f"{len(res.aligned)} aligned" in text
     assert "x".join(map(str, res.query.layers.shape)) in text
+
+
+def test_one_predicate_says_whether_a_configuration_estimates_p_2m():
+    """'calibration none' was tested as a string in five places (the bundle, eval's lines and its
+    scoring, localize's UNRATED, the table paths); one predicate takes a config or its mapping."""
+    from bevclassic import integrity
+    from bevclassic.localizer import LocalizerConfig
+
+    assert integrity.estimates_p_2m(LocalizerConfig()) and integrity.estimates_p_2m({})
+    assert integrity.estimates_p_2m({"calibration": "/some/table.json"})
+    assert not integrity.estimates_p_2m(LocalizerConfig.from_mapping({"calibration": "none"}))
+    assert not integrity.estimates_p_2m({"calibration": "none"})
+    assert integrity.table_paths(LocalizerConfig.from_mapping({"calibration": "none"})) == (None, None)
+
+
+def test_metrics_json_records_the_cells_size_of_the_scored_samples(tmp_path):
+    """metrics.json's grid gives the cells' edge over the run's samples, so report.md and eval-compare
+    need not read the dataset again (which took all samples, not a --limit run's)."""
+    import bevclassic as bc
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=3, samples=2, level="clean")
+    run = bc.evaluate(tmp_path / "d", tmp_path / "r", plots=False)
+    assert run.metrics["grid"] == {"grid_cells": 10, "cell_edge_m": [50.0, 50.0]}
+    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["grid"]["cell_edge_m"] == [50.0, 50.0]
