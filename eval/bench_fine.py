@@ -97,24 +97,31 @@ def loss_label(rec: dict) -> str:
 #: view of its map's index (``Localizer.localize_sample``); near a window's edge the two differ (on
 #: clean seed 9, sample 10, coarse margins 0.165 and 0.065), so those caches are refused
 CACHE_KIND = "retrievals of Localizer.localize_sample's index (a view of the map's index where the retriever has one)"
+#: what the cached query and retrieval depend on: the same for every config of a run, recorded in the cache
+COARSE_KEYS = ("segmenter", "fuse", "retriever", "frames")
 
 
 class RetrievalCache:
     """Coarse retrievals per sample on disk (they do not depend on the fine stage), made from the
     index eval uses (:meth:`Localizer.localize_sample`)."""
 
-    def __init__(self, root: Path | None, loc: Localizer):
+    def __init__(self, root: Path | None, loc: Localizer, config: dict):
         self.root = root
         self.loc = loc
         self._index_key = None
         self._index = None
         if root is not None:
             marker = root / "KIND"
+            kind = CACHE_KIND + "\n" + json.dumps({k: config.get(k) for k in COARSE_KEYS},
+                                                  sort_keys=True, default=str) + "\n"
             if root.is_dir() and any(root.iterdir()) and not marker.is_file():
                 raise SystemExit(f"{root}: a retrieval cache of an older bench_fine.py (retrievals of a per-window "
                                  "index, which eval no longer uses): give a new --cache folder")
+            if marker.is_file() and marker.read_text(encoding="utf-8") != kind:
+                raise SystemExit(f"{root}: a retrieval cache of another segmenter / retriever / frames setting "
+                                 f"({marker} says which): give a new --cache folder")
             root.mkdir(parents=True, exist_ok=True)
-            marker.write_text(CACHE_KIND + "\n", encoding="utf-8")
+            marker.write_text(kind, encoding="utf-8")
 
     def _index_for(self, ds: Dataset, sample, window, grid):
         from bevclassic.mapindex import supports_map_index
@@ -264,7 +271,7 @@ def run(datasets, configs: list[dict], *, cache: Path | None, limit: int | None,
         truth_probe: bool = False, corridor: bool = False):
     """Diagnose every sample under each config (interleaved); returns one record list per config."""
     locs = [Localizer(c) for c in configs]
-    rcache = RetrievalCache(cache, locs[0])
+    rcache = RetrievalCache(cache, locs[0], configs[0])
     results: list[list[dict]] = [[] for _ in configs]
     fh = out.open("w", encoding="utf-8") if out is not None else None
     try:
@@ -424,6 +431,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     configs = [_config(args.preset, args.sets)]
     configs += [_config(args.preset, args.sets + vs.split()) for vs in args.vs]
+    for vs, cfg in zip(args.vs, configs[1:]):
+        # every config is served config 0's query and coarse retrieval: a --vs of another stage would
+        # show config 0's coarse numbers under its name
+        differ = [k for k in COARSE_KEYS if cfg.get(k) != configs[0].get(k)]
+        if differ:
+            ap.error(f"--vs {vs!r} changes {', '.join(differ)}: bench_fine varies the fine stage only (every "
+                     f"config gets config 0's query and retrieval); run it again with --set and its own --cache")
     if args.from_records:
         res = [[] for _ in configs]
         for line in Path(args.from_records).read_text(encoding="utf-8").splitlines():
