@@ -39,8 +39,9 @@ parabolic fits.
   last-level score at least ``corridor_min_score``) is searched again at the last level along
   its road, +-``corridor_reach_m`` either way, at its heading and its reverse, on one canvas per
   direction; the reverse also on lines beside the road's (``corridor_turn_across_m``), as a query
-  matched turned round lands on the road's far side. A basin there that beats both the answer's score and the answer's basin re-scored
-  on that canvas by more than ``corridor_margin`` replaces it (as the block search refined it,
+  matched turned round lands on the road's far side. A basin there that beats both the answer's
+  score and the answer's basin re-scored on that canvas by more than ``corridor_margin`` replaces it
+  (as the block search refined it,
   when it did): for these answers the corridor margin stands in for ``seed_margin``. In a
   corridor the coarser levels lose the truth's basin to peaks slid along the road (level 0 ranks
   it low, or level 1 slides it and the last level's cut drops it); a clean query keeps the 0.5 m
@@ -48,7 +49,9 @@ parabolic fits.
   The corridor's placement joins the last level's states and the alternatives; one at a heading
   level 0 never swept has level-0 score 0, so a reversed answer reports confidence 0.
 * Cost (one core, ``eval/bench_fine.py``): about 20-40 ms per query seeded, a corridor search
-  about 40 ms more where it runs (a few per cent of the queries); 0.4 s for a full 360 deg sweep.
+  about 40-60 ms more where it runs (1-20 % of the queries: +3-16 % of the fine stage on the tuning
+  sets, 0.99x per whole query paired, ``eval/results/speed_session19.md``); 0.4 s for a full 360 deg
+  sweep.
 * ``Alignment.debug["alternatives"]``: the other distinct last-level hypotheses, best
   first, as (pose, last-level score, level-0 score), the answer excluded.
 
@@ -479,9 +482,12 @@ def _same_basin(st, other) -> bool:
 def _corridor_states(window, classes, weights, levels: list, region: SearchRegion, pose: Pose2D, yaw_deg: float,
                      reach_m: float, step_m: float, radius_m: float, cfg, turn_across_m: float = 0.0) -> list:
     """The last level's placements along the road through ``pose`` (:func:`_corridor_line`), at
-    ``yaw_deg`` and its reverse, the reverse also on parallel lines ``2 * radius_m`` apart covering
+    ``yaw_deg`` and its reverse, the reverse also on parallel lines ``2 * radius_m`` apart out to
     ``turn_across_m`` either way: one state (yaw, xy, score, level-0 score 0, not the seed's) per point
-    inside the region with a finite score."""
+    inside the region with a finite score. Each point's window is a square on the map's axes, so on a
+    road at an angle to them the windows leave small gaps between lines (up to ~0.5 m from the nearest
+    window at 45 deg, ~11 % of a +-6 m band, review19); a truth there is reached only at a window's
+    edge."""
     pts = _corridor_line(pose, reach_m, step_m)
     across = np.array([-math.sin(pose.yaw), math.cos(pose.yaw)])
     n = max(0, math.ceil((turn_across_m - radius_m) / (2.0 * radius_m) - 1e-9))
