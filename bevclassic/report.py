@@ -180,7 +180,7 @@ def _edges(grid: Mapping) -> str:
     edge = grid.get("cell_edge_m")
     if not edge:
         return ""
-    lo, hi = (f"{v:.4g}" for v in edge)
+    lo, hi = (f"{v:.4g}" if abs(v) < 1e4 else f"{v:.0f}" for v in edge)  # 10 km cells: not "1e+04 m"
     return f" of {lo} m" if lo == hi else f" of {lo}-{hi} m"
 
 

@@ -101,6 +101,16 @@ CACHE_KIND = "retrievals of Localizer.localize_sample's index (a view of the map
 COARSE_KEYS = ("segmenter", "fuse", "retriever", "frames")
 
 
+def eval_index(loc: Localizer, ds: Dataset, sample, window, grid):
+    """The retriever's index of a sample's window as eval's :meth:`Localizer.localize_sample` gets it:
+    a view of the map's index where the retriever has one, else one built for the window."""
+    from bevclassic.mapindex import supports_map_index
+
+    if supports_map_index(loc.retriever):
+        return loc.retriever.view(loc._cache.maps.get(ds, sample.map, loc.retriever, sample=sample), grid)
+    return loc.prepare(window, grid)
+
+
 class RetrievalCache:
     """Coarse retrievals per sample on disk (they do not depend on the fine stage), made from the
     index eval uses (:meth:`Localizer.localize_sample`)."""
@@ -124,12 +134,7 @@ class RetrievalCache:
             marker.write_text(kind, encoding="utf-8")
 
     def _index_for(self, ds: Dataset, sample, window, grid):
-        from bevclassic.mapindex import supports_map_index
-
-        loc = self.loc
-        if supports_map_index(loc.retriever):
-            return loc.retriever.view(loc._cache.maps.get(ds, sample.map, loc.retriever, sample=sample), grid)
-        return loc.prepare(window, grid)
+        return eval_index(self.loc, ds, sample, window, grid)
 
     def get(self, ds: Dataset, sample, query, window, grid):
         path = None
@@ -211,12 +216,15 @@ def _answer_state(al):
 
 
 def corridor_probe(loc: Localizer, query, window, grid: SearchGrid, aligned, truth: Pose2D) -> dict:
-    """The best last-level placement along the answer's road, either way (+-40 m,
-    ``last_level_along_road``), against the answer's own last-level score."""
+    """The best last-level placement along the answer's road, either way (+-40 m, the reverse also
+    across the road as the aligner's corridor searches it: ``last_level_along_road``), against the
+    answer's own last-level score."""
     from bevclassic.alignment.correlation import last_level_along_road
 
     al = aligned.alignment
-    peaks = last_level_along_road(query, window, grid, aligned.candidate, al.pose, loc.aligner.config)
+    cfg = loc.aligner.config
+    peaks = last_level_along_road(query, window, grid, aligned.candidate, al.pose, cfg,
+                                  turn_across_m=cfg.corridor_turn_across_m)
     out = {"answer_score": round(float(_answer_state(al)[2]), 4)}
     if peaks:
         e = pose_errors(peaks[0].pose, truth)
@@ -330,8 +338,8 @@ def cpu_per_query(datasets, configs: list[dict], *, limit: int | None) -> list[f
     """Mean CPU ms of a whole ``Localizer.localize`` (segment, retrieve, align) per config.
 
     The configs run one after the other on each query (A B A B ...), so machine load hits
-    them alike; each window's coarse index is built once, outside the timing (as the
-    localizer's window cache does for samples that share a window).
+    them alike; each window's coarse index is made once, outside the timing, as eval makes it
+    (:func:`eval_index`; the localizer's window cache reuses it for samples that share a window).
     """
     locs = [Localizer(c) for c in configs]
     total = [0.0] * len(locs)
@@ -343,7 +351,7 @@ def cpu_per_query(datasets, configs: list[dict], *, limit: int | None) -> list[f
             window, grid = ds.load_window(sample)
             if (sample.map, grid.window) != key:
                 index, key = None, None
-                index, key = locs[0].prepare(window, grid), (sample.map, grid.window)
+                index, key = eval_index(locs[0], ds, sample, window, grid), (sample.map, grid.window)
             inputs, _ = load_inputs(ds, sample)
             for i, loc in enumerate(locs):
                 t0 = time.process_time()
@@ -431,6 +439,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     configs = [_config(args.preset, args.sets)]
     configs += [_config(args.preset, args.sets + vs.split()) for vs in args.vs]
+    if configs[0].get("frames", 1) > 1:  # the query would be the current frame alone, not eval's fused one
+        ap.error("bench_fine localizes single frames (frames 1): it fuses no history frames as eval does")
     for vs, cfg in zip(args.vs, configs[1:]):
         # every config is served config 0's query and coarse retrieval: a --vs of another stage would
         # show config 0's coarse numbers under its name

@@ -302,3 +302,18 @@ def test_metrics_json_records_the_cells_size_of_the_scored_samples(tmp_path):
     run = bc.evaluate(tmp_path / "d", tmp_path / "r", plots=False)
     assert run.metrics["grid"] == {"grid_cells": 10, "cell_edge_m": [50.0, 50.0]}
     assert json.loads((tmp_path / "r" / "metrics.json").read_text())["grid"]["cell_edge_m"] == [50.0, 50.0]
+
+
+def test_localization_result_repr_of_a_declined_result(tmp_path):
+    """The repr of a result without a pose (declined below min_confidence) says so and why."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=3, samples=1, level="clean")
+    ds = Dataset(tmp_path / "d")
+    res = Localizer({**resolve("fast")[1], "min_confidence": 1.0}).localize_sample(ds, next(iter(ds)))
+    assert not res.ok and res.pose is None
+    text = repr(res)
+    assert len(text) < 400 and "pose=None" in text and "reason='declined: confidence" in text, text

@@ -301,10 +301,11 @@ def last_level_peak_near(query: BEVRaster, window: MapRaster, grid: SearchGrid, 
 
 def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
                           pose: Pose2D, cfg: "CorrelationAligner.Config", reach_m: float = 40.0,
-                          step_m: float = 3.0, radius_m: float = 2.0) -> list[Peak]:
+                          step_m: float = 3.0, radius_m: float = 2.0, turn_across_m: float = 0.0) -> list[Peak]:
     """The last level's best placement near each point of the line through ``pose`` along its
     heading, ``-reach_m`` to ``+reach_m`` every ``step_m`` (each point +-``radius_m``), at the
-    pose's heading and at its reverse; best first. A diagnosis of corridors: where a road looks
+    pose's heading and at its reverse (the reverse also on the lines beside it out to
+    ``turn_across_m``, as the aligner's corridor with ``corridor_turn_across_m``); best first. A diagnosis of corridors: where a road looks
     alike further along (or turned round), the coarser levels rank the truth's basin below slid
     peaks, and this search of the whole corridor at the finest level tells whether the score
     would still prefer it. One map canvas per direction."""
@@ -315,7 +316,7 @@ def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid,
         raise ValueError("the aligner has one level only: no local last-level search")
     classes, weights, levels = _prepare_levels(query, window, cfg)
     states = _corridor_states(window, classes, weights, levels, search_region(window, grid, candidate), pose,
-                              math.degrees(pose.yaw), reach_m, step_m, radius_m, cfg)
+                              math.degrees(pose.yaw), reach_m, step_m, radius_m, cfg, turn_across_m)
     return sorted((Peak(_state_pose(st), st[2]) for st in states), key=lambda p: -p.score)
 
 
