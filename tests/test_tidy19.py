@@ -317,3 +317,33 @@ def test_localization_result_repr_of_a_declined_result(tmp_path):
     assert not res.ok and res.pose is None
     text = repr(res)
     assert len(text) < 400 and "pose=None" in text and "reason='declined: confidence" in text, text
+
+
+def test_bev_builds_the_camera_segmenter_once_and_hands_it_to_the_hook(tmp_path, monkeypatch):
+    """--camera-set was parsed into a fusion segmenter twice (checked in bev before any work, then built
+    again inside the camera hook): the one built in bev, with the options given, is the hook's."""
+    import bevclassic.cli.bev as bev
+    from bevclassic.cli import main
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-20, 20, (500, 4)).astype(np.float32)
+    pts[:, 2], pts[:, 3] = 0.0, 0.5
+    pts.tofile(tmp_path / "a.bin")
+    real_load, got = bev._load_input, []
+
+    def load(args):  # a sample with cameras (the hook below stands for bevclassic.camera's)
+        inputs, name = real_load(args)
+        inputs.sensors["cameras"] = [{"image": "front.jpg"}]
+        return inputs, name
+
+    def panels(inputs, out, *, lidar=None, args=None, segmenter=None):
+        got.append(segmenter)
+        return []
+
+    monkeypatch.setattr(bev, "_load_input", load)
+    arguments, _ = bev._camera_hooks()  # the camera package's --camera-set
+    monkeypatch.setattr(bev, "_camera_hooks", lambda: (arguments, panels))
+    assert main(["bev", str(tmp_path / "a.bin"), "--format", "kitti_bin", "-q", "--out", str(tmp_path / "o"),
+                 "--camera-set", "camera.ipm.max_range_m=30"]) == 0
+    (seg,) = got
+    assert seg is not None and seg.config.camera.ipm.max_range_m == 30.0

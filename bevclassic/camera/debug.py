@@ -93,20 +93,24 @@ def bev_arguments(parser) -> None:
                         help=f"camera panel size in pixels (default 400, {PANEL_SIZE_RANGE[0]} to {PANEL_SIZE_RANGE[1]})")
 
 
-def bev_panels(inputs, out, *, lidar=None, args=None) -> list[Path]:
+def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None) -> list[Path]:
     """Write the camera panels of a sample with cameras; return the files written.
 
     Runs the ``fusion`` segmenter on ``inputs`` (so the panels show exactly what
-    the segmenter would produce: lidar-masked IPM, camera, lidar and fused BEVs).
-    ``lidar`` (the command's own LidarBEV) is not needed and only accepted for the
-    hook's signature.
+    the segmenter would produce: lidar-masked IPM, camera, lidar and fused BEVs):
+    ``segmenter`` when given (``bevclassic bev`` builds it from ``--camera-set``
+    before any work), else one built from ``args.camera_set``. ``lidar`` (the
+    command's own LidarBEV) is not needed and only accepted for the hook's signature.
     """
-    from ..config import parse_overrides
-    from ..registry import create
     from ..viz import save_rgb
 
-    overrides = parse_overrides(getattr(args, "camera_set", []) if args is not None else [])
-    seg = create("segmenter", "fusion", overrides)
+    seg = segmenter
+    if seg is None:
+        from ..config import parse_overrides
+        from ..registry import create
+
+        given = getattr(args, "camera_set", []) if args is not None else []
+        seg = create("segmenter", "fusion", parse_overrides(given))
     res = seg.run(inputs)
     pics = camera_panels(res.camera, lidar=res.lidar, fused=res.bev, quality=res.camera_quality,
                          size=getattr(args, "camera_size", 400) if args is not None else 400)

@@ -13,8 +13,9 @@ Input is either a point-cloud file (``--format`` when the name does not tell it,
 * ``bev.json``: summary (classes, areas, timing, point counts, the resolved options).
 
 Camera sections: when ``bevclassic.camera`` defines ``bev_arguments(parser)`` and
-``bev_panels(inputs, out, *, lidar, args) -> list[Path]``, this command adds the
-former's options and calls the latter for samples with cameras (see :func:`run`).
+``bev_panels(inputs, out, *, lidar, args, segmenter) -> list[Path]``, this command adds the
+former's options and calls the latter for samples with cameras (see :func:`run`), with the fusion
+segmenter built from ``--camera-set`` before any work.
 """
 from __future__ import annotations
 
@@ -159,10 +160,10 @@ def run(args) -> int:
         if args.history is not None:
             options["max_history"] = args.history
         seg = create("segmenter", "lidar", options)
-        if getattr(args, "camera_set", None):
-            # the camera hook builds the fusion segmenter from them after the lidar BEV was written: an
-            # unknown key left a folder of lidar pictures and an incomplete bev.json
-            create("segmenter", "fusion", parse_overrides(args.camera_set))
+        # the camera hook's segmenter, built here (once): built in the hook, after the lidar BEV was
+        # written, an unknown key left a folder of lidar pictures and an incomplete bev.json
+        fusion = (create("segmenter", "fusion", parse_overrides(getattr(args, "camera_set", None) or []))
+                  if inputs.sensors.get("cameras") else None)
     except ConfigError as e:
         print(f"bevclassic bev: error: {e}", file=sys.stderr)
         return 2
@@ -176,7 +177,7 @@ def run(args) -> int:
         # bev.json says "incomplete" while the pictures are written: a run stopped halfway left the earlier
         # sweep's bev.json beside this one's bev.png
         with writing_own_folder(out, "bev.json", earlier, _BEV_PICTURES, files, source=str(args.source), id=name):
-            summary = _write(args, out, inputs, name, seg, result, cpu_s, files)
+            summary = _write(args, out, inputs, name, seg, result, cpu_s, files, fusion)
         remove_stale(out, earlier, files)  # e.g. an earlier sample's camera pictures beside a lidar-only BEV
     bev = result.raster
     if not args.quiet:
@@ -195,7 +196,7 @@ def run(args) -> int:
 _BEV_PICTURES = ("bev.png", "bev_valid.png", "bev_color.png", "bev_panels.png")
 
 
-def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files: list[str]) -> dict:
+def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files: list[str], fusion=None) -> dict:
     """Write the pictures and bev.json (last); ``files`` gets each name as it is written."""
     import cv2
 
@@ -233,7 +234,7 @@ def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files:
     _, panels = _camera_hooks()
     if panels is not None and inputs.sensors.get("cameras"):
         try:
-            extra = panels(inputs, out, lidar=result, args=args)
+            extra = panels(inputs, out, lidar=result, args=args, segmenter=fusion)
         except BaseException:  # stopped inside the hook (Ctrl-C): its pictures so far, for the next run to remove
             files += sorted(p.name for p in out.glob("camera_*.png") if p.name not in files)
             raise
