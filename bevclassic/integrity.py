@@ -65,8 +65,8 @@ from .errors import ConfigError
 from .geometry import Pose2D, wrap_angle
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
-           "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "load_model", "fit_model", "best_pose",
-           "CALIBRATION_DIR", "AreaCorrection", "load_area_correction", "search_scale", "WINDOW_KM2"]
+           "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "load_model", "fit_model",
+           "best_pose", "CALIBRATION_DIR", "AreaCorrection", "load_area_correction", "search_scale", "WINDOW_KM2"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "calibration"
 

@@ -163,7 +163,8 @@ def test_the_report_names_the_grid_its_top1_is_measured_on(tmp_path):
     root = tmp_path / "d"
     _hand_made(root)
     run = bc.evaluate(root, tmp_path / "r", plots=False)
-    assert run.metrics["grid"] == {"grid_cells": 10, "cell_edge_m": [20.0, 30.0]}  # the size, from the run's samples
+    # the cells' size, from the run's samples
+    assert run.metrics["grid"] == {"grid_cells": 10, "cell_edge_m": [20.0, 30.0]}
     text = (tmp_path / "r" / "report.md").read_text()
     assert "Each window cut into 10 x 10 cells of 20-30 m (dataset.json grid_cells)" in text  # 200 m and 300 m x 200 m
     head = json.loads((root / "dataset.json").read_text())

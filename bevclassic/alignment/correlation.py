@@ -41,11 +41,10 @@ parabolic fits.
   direction; the reverse also on lines beside the road's (``corridor_turn_across_m``), as a query
   matched turned round lands on the road's far side. A basin there that beats both the answer's
   score and the answer's basin re-scored on that canvas by more than ``corridor_margin`` replaces it
-  (as the block search refined it,
-  when it did): for these answers the corridor margin stands in for ``seed_margin``. In a
-  corridor the coarser levels lose the truth's basin to peaks slid along the road (level 0 ranks
-  it low, or level 1 slides it and the last level's cut drops it); a clean query keeps the 0.5 m
-  margin that tells them apart, a noisy one mostly does not (``eval/results/fine_notes.md``).
+  (as the block search refined it, when it did): for these answers the corridor margin stands in
+  for ``seed_margin``. In a corridor the coarser levels lose the truth's basin to peaks slid along
+  the road (level 0 ranks it low, or level 1 slides it and the last level's cut drops it); a clean
+  query keeps the 0.5 m margin that tells them apart, a noisy one mostly does not (``eval/results/fine_notes.md``).
   The corridor's placement joins the last level's states and the alternatives; one at a heading
   level 0 never swept has level-0 score 0, so a reversed answer reports confidence 0.
 * Cost (one core, ``eval/bench_fine.py``): about 20-40 ms per query seeded, a corridor search
@@ -301,12 +300,13 @@ def last_level_peak_near(query: BEVRaster, window: MapRaster, grid: SearchGrid, 
 
 def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid, candidate: Candidate,
                           pose: Pose2D, cfg: "CorrelationAligner.Config", reach_m: float = 40.0,
-                          step_m: float = 3.0, radius_m: float = 2.0, turn_across_m: float = 0.0) -> list[Peak]:
+                          step_m: float = 3.0, radius_m: float = 2.0,
+                          turn_across_m: float = 0.0) -> list[Peak]:
     """The last level's best placement near each point of the line through ``pose`` along its
     heading, ``-reach_m`` to ``+reach_m`` every ``step_m`` (each point +-``radius_m``), at the
     pose's heading and at its reverse (the reverse also on the lines beside it out to
-    ``turn_across_m``, as the aligner's corridor with ``corridor_turn_across_m``); best first. A diagnosis of corridors: where a road looks
-    alike further along (or turned round), the coarser levels rank the truth's basin below slid
+    ``turn_across_m``, as the aligner's corridor with ``corridor_turn_across_m``); best first. A
+    diagnosis of corridors: where a road looks alike further along (or turned round), the coarser levels rank the truth's basin below slid
     peaks, and this search of the whole corridor at the finest level tells whether the score
     would still prefer it. One map canvas per direction."""
     if not (reach_m >= 0 and step_m > 0 and radius_m > 0) or 2.0 * radius_m < step_m:
