@@ -5,12 +5,13 @@ Formats (``sensors.lidar_format``):
 * ``nuscenes_bin``: float32 records x, y, z, intensity, ring (``*.pcd.bin``).
 * ``kitti_bin``: float32 records x, y, z, intensity (``*.bin``).
 * ``npy``: an (N, >=3) array: x, y, z[, intensity[, ring]]; or a structured array with fields ``x``,
-  ``y``, ``z`` (and ``intensity`` / ``reflectance``, ``ring`` / ``laser_number``), as pypcd and ros_numpy save one.
+  ``y``, ``z`` (and ``intensity`` / ``reflectance`` / ``i``, ``ring`` / ``laser_number``), as pypcd and
+  ros_numpy save one.
 * ``npz``: arrays ``xyz`` (N, 3) with optional ``intensity`` and ``laser_number`` / ``ring``
   (the Argoverse 2 derived files), or a single (N, >=3) array ``points``.
 * ``pcd`` / ``ply``: read with open3d's tensor reader (optional extra ``lidar``), which keeps
-  every field: ``intensity`` (or ``reflectance``) and ``ring`` (or ``laser_number``) are
-  used, an ``rgb`` colour is not intensity. The header is checked against the data first
+  every field: ``intensity`` (or ``reflectance``, or ``i``) and ``ring`` (or ``laser_number``) are
+  used, an ``rgb`` colour is not intensity. Intensities outside 0..65535 are refused in every format. The header is checked against the data first
   (points declared vs present, SIZE/TYPE/COUNT vs record length).
 * ``feather``: an Argoverse 2 sweep (columns x, y, z, intensity, laser_number),
   read with pyarrow (optional extra ``av2``).
@@ -283,6 +284,15 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
             finite &= ok
         else:  # a column of NaN is an intensity the sensor did not give: the points stand ("0 of N finite")
             inten = None
+    if inten is not None:
+        # a return strength is never negative, nor above 16 bits (the .bin formats' layout check says the
+        # same): a signed column or another quantity read as intensity would weigh the paint test wrongly
+        vals = inten[finite]
+        bad = (vals < 0) | (vals > _MAX_INTENSITY)
+        if bad.any():
+            raise InputError(f"{int(bad.sum())} of {len(vals)} intensities are outside 0..{_MAX_INTENSITY:g} "
+                             f"(e.g. {float(vals[bad][0]):g}): a return strength, in the sensor's units",
+                             file=path, key="intensity")
     n_drop = int(n - finite.sum())
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
@@ -486,7 +496,7 @@ def _read_open3d(path: Path, fmt: str):
 
 
 #: field names read as intensity / laser index from .pcd and .ply, first match wins
-_INTENSITY_FIELDS = ("intensity", "reflectance")
+_INTENSITY_FIELDS = ("intensity", "reflectance", "i")
 _RING_FIELDS = ("ring", "laser_number")
 _PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
 _HEADER_MAX_BYTES = 1 << 16

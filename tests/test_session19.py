@@ -1,0 +1,56 @@
+"""Session 19, lead: defects probe19 found and left (point-cloud intensity) and bev's --T."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+def _sweep(n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-20, 20, (n, 4)).astype(np.float32)
+    pts[:, 2] = 0.0
+    pts[:, 3] = 0.5
+    return pts
+
+
+def test_negative_intensities_are_refused_in_every_format(tmp_path):
+    """.bin records with a negative intensity were refused, an .npy / .npz / structured array with the
+    same values taken (a signed column or another quantity read as return strength)."""
+    from bevclassic.errors import InputError
+    from bevclassic.lidar.io import read_point_cloud
+
+    pts = _sweep()
+    pts[:5, 3] = -3.0
+    np.save(tmp_path / "a.npy", pts)
+    np.savez(tmp_path / "b.npz", xyz=pts[:, :3], intensity=pts[:, 3])
+    rec = np.zeros(len(pts), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4")])
+    for i, k in enumerate("xyz"):
+        rec[k] = pts[:, i]
+    rec["intensity"] = pts[:, 3]
+    np.save(tmp_path / "c.npy", rec)
+    for name in ("a.npy", "b.npz", "c.npy"):
+        with pytest.raises(InputError) as e:
+            read_point_cloud(tmp_path / name)
+        text = str(e.value)
+        assert name in text and "intensity" in text and "5 of 400 intensities are outside 0..65535" in text, text
+    pts[:5, 3] = 0.5  # the same sweep with proper intensities reads
+    np.save(tmp_path / "ok.npy", pts)
+    cloud = read_point_cloud(tmp_path / "ok.npy")
+    assert len(cloud.xyz) == 400 and np.allclose(cloud.intensity, 0.5)
+
+
+def test_a_structured_array_field_named_i_is_intensity(tmp_path):
+    """pypcd / PCL exports name the return strength 'i' as often as 'intensity': it was dropped."""
+    from bevclassic.lidar.io import read_point_cloud
+
+    pts = _sweep()
+    pts[:, 3] = np.linspace(0, 200, len(pts))
+    rec = np.zeros(len(pts), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("i", "f4")])
+    for i, k in enumerate("xyz"):
+        rec[k] = pts[:, i]
+    rec["i"] = pts[:, 3]
+    np.save(tmp_path / "s.npy", rec)
+    cloud = read_point_cloud(tmp_path / "s.npy")
+    assert cloud.intensity is not None and np.allclose(cloud.intensity, pts[:, 3])
