@@ -54,3 +54,27 @@ def test_a_structured_array_field_named_i_is_intensity(tmp_path):
     np.save(tmp_path / "s.npy", rec)
     cloud = read_point_cloud(tmp_path / "s.npy")
     assert cloud.intensity is not None and np.allclose(cloud.intensity, pts[:, 3])
+
+
+def test_bev_T_takes_a_json_file_and_names_the_option(tmp_path, capsys):
+    """--T's help read as if a JSON file were taken, but a file was 'not valid JSON: Expecting value'; a
+    bad matrix was named as the dataset's key sensors.T_ego_lidar, not the option."""
+    from bevclassic.cli import main
+
+    _sweep().tofile(tmp_path / "a.bin")
+    shift = [[1, 0, 0, 2.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    (tmp_path / "T.json").write_text(json.dumps(shift))
+    base = ["bev", str(tmp_path / "a.bin"), "--format", "kitti_bin", "-q"]
+    assert main(base + ["--out", str(tmp_path / "f"), "--T", str(tmp_path / "T.json")]) == 0
+    assert main(base + ["--out", str(tmp_path / "t"), "--T", json.dumps(shift)]) == 0
+    assert (tmp_path / "f" / "bev.png").read_bytes() == (tmp_path / "t" / "bev.png").read_bytes()
+    assert main(base + ["--out", str(tmp_path / "n")]) == 0
+    assert (tmp_path / "n" / "bev.png").read_bytes() != (tmp_path / "t" / "bev.png").read_bytes()  # the shift applied
+    capsys.readouterr()
+    transposed = [list(r) for r in zip(*shift)]
+    (tmp_path / "bad.json").write_text(json.dumps(transposed))
+    assert main(base + ["--out", str(tmp_path / "b"), "--T", str(tmp_path / "bad.json")]) == 1
+    err = capsys.readouterr().err
+    assert f"--T {tmp_path / 'bad.json'}: last row is" in err and "sensors.T_ego_lidar" not in err, err
+    assert main(base + ["--out", str(tmp_path / "r"), "--T", "[[1, 2], [3]]"]) == 1
+    assert "--T: must be a finite 4x4 matrix of numbers" in capsys.readouterr().err

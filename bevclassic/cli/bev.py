@@ -50,7 +50,9 @@ def add_arguments(p):
     p.add_argument("--format", default=None,
                    help="lidar format of a file: nuscenes_bin, kitti_bin, npy, npz, pcd, ply, feather "
                         "(default: from the file name)")
-    p.add_argument("--T", default=None, help="sensor -> ego 4x4 matrix as JSON (file input; default identity)")
+    p.add_argument("--T", default=None,
+                   help="sensor -> ego 4x4 matrix: JSON text or a JSON file holding it (a point-cloud file input; "
+                        "default identity)")
     p.add_argument("--id", default=None, help="sample id (dataset input)")
     p.add_argument("--history", type=int, default=None,
                    help="earlier sweeps of sensors.lidar_history to accumulate (default: the segmenter's)")
@@ -129,12 +131,29 @@ def _load_input(args):
     if args.T:
         from .._io import json_loads
 
+        text, where = args.T, "--T"
+        if not args.T.lstrip().startswith("[") and Path(args.T).is_file():  # a calibration file holding the matrix
+            where = f"--T {args.T}"
+            try:
+                text = Path(args.T).read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as e:
+                raise InputError(f"{where}: cannot read the file ({e})") from None
         try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
-            sensors["T_ego_lidar"] = json_loads(args.T)
+            sensors["T_ego_lidar"] = json_loads(text)
         except json.JSONDecodeError as e:
-            raise InputError(f"--T is not valid JSON: {e}", key="--T") from None
+            raise InputError(f"{where} is not valid JSON (a 4x4 matrix as JSON text, or a file holding one): "
+                             f"{e}") from None
         except RecursionError:
-            raise InputError("--T is nested too deeply", key="--T") from None
+            raise InputError(f"{where} is nested too deeply") from None
+        from ..geometry import rigid_transform_problem
+
+        # checked here, naming the option: the reader names the dataset's key (sensors.T_ego_lidar)
+        try:
+            problem = rigid_transform_problem(sensors["T_ego_lidar"])
+        except (TypeError, ValueError):  # ragged rows, strings
+            problem = "must be a finite 4x4 matrix of numbers"
+        if problem:
+            raise InputError(f"{where}: {problem}")
     stem = src.name.split(".")[0]
     return SensorInput(sensors, {}, src.parent), stem
 
