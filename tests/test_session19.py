@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -78,3 +79,35 @@ def test_bev_T_takes_a_json_file_and_names_the_option(tmp_path, capsys):
     assert f"--T {tmp_path / 'bad.json'}: last row is" in err and "sensors.T_ego_lidar" not in err, err
     assert main(base + ["--out", str(tmp_path / "r"), "--T", "[[1, 2], [3]]"]) == 1
     assert "--T: must be a finite 4x4 matrix of numbers" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt", ["geojson", "lanelet2"])
+def test_a_map_file_over_the_size_limit_is_refused_before_it_is_parsed(tmp_path, monkeypatch, fmt):
+    """A JSON map or Lanelet2 XML is parsed whole (~10x its size in memory): one of gigabytes exhausted
+    the machine before anything was said. Over the limit it is refused, naming the file and how to
+    raise the limit; under it, it reads."""
+    from bevclassic.errors import InputError
+    from bevclassic.vector.io import read_vector_map
+
+    if fmt == "geojson":
+        path = tmp_path / "m.geojson"
+        square = [[1000, 1000], [1060, 1000], [1060, 1060], [1000, 1060], [1000, 1000]]
+        feats = [{"type": "Feature", "properties": {"layer": "drivable_area"},
+                  "geometry": {"type": "Polygon", "coordinates": [square]}}]
+        # metres (coordinates beyond lon/lat range), padded past the small limit below
+        path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}) + " " * 300_000)
+    else:
+        import os
+        import shutil
+
+        src = Path(os.environ.get("BEVCLASSIC_DATA", "../shared/data")) / "lanelet2-karlsruhe" / "mapping_example.osm"
+        if not src.is_file():
+            pytest.skip(f"{src} not found (set BEVCLASSIC_DATA)")
+        path = tmp_path / "m.osm"
+        shutil.copy(src, path)
+    monkeypatch.setenv("BEVCLASSIC_MAX_MAP_FILE_MB", "0.1")
+    with pytest.raises(InputError) as e:
+        read_vector_map(path, fmt)
+    assert str(path) in str(e.value) and "BEVCLASSIC_MAX_MAP_FILE_MB" in str(e.value), e.value
+    monkeypatch.setenv("BEVCLASSIC_MAX_MAP_FILE_MB", "64")
+    assert read_vector_map(path, fmt) is not None

@@ -10,7 +10,11 @@ from ..errors import InputError
 
 
 def load_json(path: str | Path) -> Any:
-    """Parse a map JSON file; a missing file or malformed JSON names the file and line."""
+    """Parse a map JSON file; a missing file or malformed JSON names the file and line, and one over
+    the size limit (:mod:`._file_limit`) is refused before it is read."""
+    from ._file_limit import check_map_file_size
+
+    check_map_file_size(path)
     return _load_json(path, what="map file")
 
 

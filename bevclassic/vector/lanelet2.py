@@ -61,6 +61,9 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
     src = str(path)
     if not path.is_file():
         raise InputError("map file not found", file=path)
+    from ._file_limit import check_map_file_size
+
+    check_map_file_size(path)  # ElementTree holds the whole file, ~10x its size
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
