@@ -14,8 +14,7 @@ from ..errors import InputError
 from ..limits import Limit
 from ..raster import positive_finite
 
-__all__ = ["MAX_MAP_FILE_ENV", "DEFAULT_MAX_MAP_FILE_MB", "set_max_map_file_mb", "max_map_file_mb",
-           "check_map_file_size"]
+__all__ = ["MAX_MAP_FILE_ENV", "DEFAULT_MAX_MAP_FILE_MB", "check_map_file_size"]
 
 #: environment variable holding the limit in MiB
 MAX_MAP_FILE_ENV = "BEVCLASSIC_MAX_MAP_FILE_MB"
@@ -25,21 +24,8 @@ MAX_MAP_FILE_ENV = "BEVCLASSIC_MAX_MAP_FILE_MB"
 DEFAULT_MAX_MAP_FILE_MB = 512.0
 
 
-def _valid(v, where: str) -> float:
-    return positive_finite(v, what="the map-file size limit (MiB)", key=where)
-
-
-_LIMIT = Limit(MAX_MAP_FILE_ENV, DEFAULT_MAX_MAP_FILE_MB, _valid)
-
-
-def set_max_map_file_mb(mb: float | None) -> None:
-    """This process's limit in MiB (None: back to the environment or the default)."""
-    _LIMIT.set(mb, "set_max_map_file_mb")
-
-
-def max_map_file_mb() -> float:
-    """The limit in force: :func:`set_max_map_file_mb`, else ``$BEVCLASSIC_MAX_MAP_FILE_MB``, else the default."""
-    return _LIMIT.get()
+_LIMIT = Limit(MAX_MAP_FILE_ENV, DEFAULT_MAX_MAP_FILE_MB,
+               lambda v, where: positive_finite(v, what="the map-file size limit (MiB)", key=where))
 
 
 def check_map_file_size(path: str | Path) -> None:
@@ -48,7 +34,7 @@ def check_map_file_size(path: str | Path) -> None:
         size = os.path.getsize(path)
     except OSError:  # missing or unreadable: the reader names it
         return
-    limit = max_map_file_mb()
+    limit = _LIMIT.get()
     if size > limit * 2**20:
         raise InputError(f"a map file of {size / 2**20:.0f} MiB, over the {limit:g} MiB limit for a file parsed "
                          f"whole (~10x its size in memory); raise it with the environment variable "
