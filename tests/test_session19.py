@@ -111,3 +111,27 @@ def test_a_map_file_over_the_size_limit_is_refused_before_it_is_parsed(tmp_path,
     assert str(path) in str(e.value) and "BEVCLASSIC_MAX_MAP_FILE_MB" in str(e.value), e.value
     monkeypatch.setenv("BEVCLASSIC_MAX_MAP_FILE_MB", "64")
     assert read_vector_map(path, fmt) is not None
+
+
+def test_coarse_probe_counts_what_eval_retrieves(tmp_path, capsys):
+    """eval/coarse_probe.py's top-1x1 / top-3x3 are eval's: its retrieval (a view of the map's index) gives
+    each sample the top-1 cell Localizer.localize_sample reports."""
+    from _eval_modules import load_eval
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.grid import SearchGrid
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    probe = load_eval("coarse_probe")
+    write_dataset(tmp_path / "d", seed=9, samples=4, level="noisy")
+    ds = Dataset(tmp_path / "d")
+    loc = Localizer(resolve("fast")[1])
+    top1 = top3 = 0
+    for s in ds:
+        cell, truth = loc.localize_sample(ds, s).cell, ds.grid(s).cell_of(s.pose.xy)
+        top1 += tuple(cell) == tuple(truth)
+        top3 += SearchGrid.cells_within(tuple(cell), tuple(truth), 1)
+    assert probe.main([str(tmp_path / "d"), "--variants", "{}"]) == 0
+    assert f"{{}}: n 4, top-1x1 {top1}, top-3x3 {top3}," in capsys.readouterr().out
