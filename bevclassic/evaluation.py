@@ -163,8 +163,9 @@ ERROR_PREFIX = "error: "
 _STATE: dict = {}
 
 
-def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False) -> dict:
-    """The dataset and localizer one process (or one Dask worker thread) localizes with."""
+def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> dict:
+    """The dataset and localizer one process (or one Dask worker thread) localizes with (``localizer``:
+    one the caller built for ``config``, else one built here)."""
     from .localizer import Localizer
 
     try:
@@ -173,16 +174,13 @@ def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False) -> 
         cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would fight them
     except Exception:  # noqa: BLE001 - threading tweak only
         pass
-    return {"dataset": Dataset(dataset_dir, allow_outside=allow_outside), "localizer": Localizer(config)}
+    return {"dataset": Dataset(dataset_dir, allow_outside=allow_outside),
+            "localizer": localizer if localizer is not None else Localizer(config)}
 
 
 def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> None:
-    """This process's dataset and localizer (``localizer``: one the caller built for ``config``)."""
     _STATE.clear()
-    if localizer is None:
-        _STATE.update(_open_state(dataset_dir, config, allow_outside))
-    else:
-        _STATE.update(dataset=Dataset(dataset_dir, allow_outside=allow_outside), localizer=localizer)
+    _STATE.update(_open_state(dataset_dir, config, allow_outside, localizer))
 
 
 def _init_worker(dataset_dir: str, config: dict, parent_pid: int, allow_outside: bool = False,
