@@ -382,8 +382,6 @@ class Localizer:
         window as a view of it; ``timings["index"]`` is the time that took (0 when the
         map's index was in memory already), ``timings["prepare"]`` the window's share.
         """
-        from .mapindex import supports_map_index
-
         inputs, history = load_inputs(dataset, sample, frames=self.config.frames)
         grid = dataset.grid(sample)
         key = (sample.map, grid)
@@ -392,15 +390,7 @@ class Localizer:
         def build():
             nonlocal prep, index_s
             window, grid = dataset.load_window(sample)
-            if supports_map_index(self.retriever):
-                map_index = self._cache.maps.get(dataset, sample.map, self.retriever, sample=sample)
-                index_s = self._cache.maps.build_s
-                tp = time.perf_counter()
-                index = self.retriever.view(map_index, grid)
-            else:
-                tp = time.perf_counter()
-                index = self.prepare(window, grid)
-            prep = time.perf_counter() - tp
+            index, index_s, prep = self._window_index(dataset, sample, window, grid)
             return window, grid, index
 
         if not reuse_window:
@@ -411,6 +401,28 @@ class Localizer:
         result.timings["index"] = index_s
         result.timings["total"] += prep + index_s
         return result
+
+    def window_index(self, dataset, sample, window: MapRaster, grid: SearchGrid):
+        """The retriever's index of ``sample``'s window as :meth:`localize_sample` makes it: a view of
+        its map's index (built or loaded once per map) where the retriever has one, else one built for
+        the window. Diagnoses that retrieve on their own (``eval/bench_fine.py``) use it to see what
+        eval sees."""
+        return self._window_index(dataset, sample, window, grid)[0]
+
+    def _window_index(self, dataset, sample, window: MapRaster, grid: SearchGrid):
+        """(index, seconds building or loading the map's index, seconds of the window's share)."""
+        from .mapindex import supports_map_index
+
+        index_s = 0.0
+        if supports_map_index(self.retriever):
+            map_index = self._cache.maps.get(dataset, sample.map, self.retriever, sample=sample)
+            index_s = self._cache.maps.build_s
+            tp = time.perf_counter()
+            index = self.retriever.view(map_index, grid)
+        else:
+            tp = time.perf_counter()
+            index = self.prepare(window, grid)
+        return index, index_s, time.perf_counter() - tp
 
 
 def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchGrid,

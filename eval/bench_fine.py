@@ -101,16 +101,6 @@ CACHE_KIND = "retrievals of Localizer.localize_sample's index (a view of the map
 COARSE_KEYS = ("segmenter", "fuse", "retriever", "frames")
 
 
-def eval_index(loc: Localizer, ds: Dataset, sample, window, grid):
-    """The retriever's index of a sample's window as eval's :meth:`Localizer.localize_sample` gets it:
-    a view of the map's index where the retriever has one, else one built for the window."""
-    from bevclassic.mapindex import supports_map_index
-
-    if supports_map_index(loc.retriever):
-        return loc.retriever.view(loc._cache.maps.get(ds, sample.map, loc.retriever, sample=sample), grid)
-    return loc.prepare(window, grid)
-
-
 class RetrievalCache:
     """Coarse retrievals per sample on disk (they do not depend on the fine stage), made from the
     index eval uses (:meth:`Localizer.localize_sample`)."""
@@ -133,9 +123,6 @@ class RetrievalCache:
             root.mkdir(parents=True, exist_ok=True)
             marker.write_text(kind, encoding="utf-8")
 
-    def _index_for(self, ds: Dataset, sample, window, grid):
-        return eval_index(self.loc, ds, sample, window, grid)
-
     def get(self, ds: Dataset, sample, query, window, grid):
         path = None
         if self.root is not None:
@@ -145,7 +132,7 @@ class RetrievalCache:
         key = (str(ds.root), sample.map, grid.window)
         if key != self._index_key:
             self._index, self._index_key = None, None
-            self._index, self._index_key = self._index_for(ds, sample, window, grid), key
+            self._index, self._index_key = self.loc.window_index(ds, sample, window, grid), key
         retrieval = self.loc.retriever.retrieve(query, self._index)
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -339,7 +326,7 @@ def cpu_per_query(datasets, configs: list[dict], *, limit: int | None) -> list[f
 
     The configs run one after the other on each query (A B A B ...), so machine load hits
     them alike; each window's coarse index is made once, outside the timing, as eval makes it
-    (:func:`eval_index`; the localizer's window cache reuses it for samples that share a window).
+    (:meth:`Localizer.window_index`; the localizer's window cache reuses it for samples that share a window).
     """
     locs = [Localizer(c) for c in configs]
     total = [0.0] * len(locs)
@@ -351,7 +338,7 @@ def cpu_per_query(datasets, configs: list[dict], *, limit: int | None) -> list[f
             window, grid = ds.load_window(sample)
             if (sample.map, grid.window) != key:
                 index, key = None, None
-                index, key = eval_index(locs[0], ds, sample, window, grid), (sample.map, grid.window)
+                index, key = locs[0].window_index(ds, sample, window, grid), (sample.map, grid.window)
             inputs, _ = load_inputs(ds, sample)
             for i, loc in enumerate(locs):
                 t0 = time.process_time()

@@ -1,7 +1,7 @@
 """The coarse stage alone: top-1x1 / top-3x3 of retriever settings on the same queries, and where
 each query it misses loses the truth.
 
-The retrieval runs as eval runs it (:func:`bench_fine.eval_index`: a view of the map's index), the
+The retrieval runs as eval runs it (:meth:`Localizer.window_index`: a view of the map's index), the
 query as ``fast``'s segmenter makes it. Settings are retriever options (JSON), compared query by
 query in one process; ``--misses`` describes the first setting's misses: the coarse pairs near the
 truth, the refined hypotheses near it, the re-ranked places, and the rank of the truth's block among
@@ -20,7 +20,6 @@ import math
 import sys
 import time
 
-from bench_fine import eval_index
 from bevclassic.dataset import Dataset
 from bevclassic.grid import SearchGrid
 from bevclassic.localizer import Localizer, load_inputs
@@ -75,7 +74,7 @@ def main(argv=None) -> int:
                 query = query.with_classes(window.classes)
             n += 1
             for i, loc in enumerate(locs):
-                index = eval_index(loc, ds, s, window, grid)
+                index = loc.window_index(ds, s, window, grid)
                 t0 = time.process_time()
                 r = loc.retriever.retrieve(query, index)
                 cpu[i] += time.process_time() - t0
