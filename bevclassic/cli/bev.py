@@ -182,7 +182,7 @@ def run(args) -> int:
         # the camera hook's segmenter, built here (once): built in the hook, after the lidar BEV was
         # written, an unknown key left a folder of lidar pictures and an incomplete bev.json
         fusion = (create("segmenter", "fusion", parse_overrides(getattr(args, "camera_set", None) or []))
-                  if inputs.sensors.get("cameras") else None)
+                  if inputs.sensors.get("cameras") and _camera_hooks()[1] is not None else None)
     except ConfigError as e:
         print(f"bevclassic bev: error: {e}", file=sys.stderr)
         return 2
