@@ -306,9 +306,9 @@ def last_level_along_road(query: BEVRaster, window: MapRaster, grid: SearchGrid,
     heading, ``-reach_m`` to ``+reach_m`` every ``step_m`` (each point +-``radius_m``), at the
     pose's heading and at its reverse (the reverse also on the lines beside it out to
     ``turn_across_m``, as the aligner's corridor with ``corridor_turn_across_m``); best first. A
-    diagnosis of corridors: where a road looks alike further along (or turned round), the coarser levels rank the truth's basin below slid
-    peaks, and this search of the whole corridor at the finest level tells whether the score
-    would still prefer it. One map canvas per direction."""
+    diagnosis of corridors: where a road looks alike further along (or turned round), the coarser
+    levels rank the truth's basin below slid peaks, and this search of the whole corridor at the
+    finest level tells whether the score would still prefer it. One map canvas per direction."""
     if not (reach_m >= 0 and step_m > 0 and radius_m > 0) or 2.0 * radius_m < step_m:
         raise ValueError(f"reach_m >= 0, step_m > 0 and radius_m >= step_m / 2 (the points' windows must "
                          f"cover the line), got {reach_m}, {step_m}, {radius_m}")

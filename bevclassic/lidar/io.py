@@ -11,10 +11,12 @@ Formats (``sensors.lidar_format``):
   (the Argoverse 2 derived files), or a single (N, >=3) array ``points``.
 * ``pcd`` / ``ply``: read with open3d's tensor reader (optional extra ``lidar``), which keeps
   every field: ``intensity`` (or ``reflectance``, or ``i``) and ``ring`` (or ``laser_number``) are
-  used, an ``rgb`` colour is not intensity. Intensities outside 0..65535 are refused in every format. The header is checked against the data first
+  used, an ``rgb`` colour is not intensity. The header is checked against the data first
   (points declared vs present, SIZE/TYPE/COUNT vs record length).
 * ``feather``: an Argoverse 2 sweep (columns x, y, z, intensity, laser_number),
   read with pyarrow (optional extra ``av2``).
+
+Intensities outside 0..65535 are refused in every format.
 
 Bad input (missing file, empty cloud, a file whose size is not a whole number of
 records, a ``.bin`` whose values do not fit its format, e.g. nuScenes records read as KITTI,
