@@ -110,7 +110,7 @@ HYPOTHESIS_GAP = 0.08
 MAX_HYPOTHESES = 4
 #: a runner-up this close to the answer's score is a tie: the evidence cannot tell them apart
 TIE_GAP = 0.01
-#: see :func:`slide_cap`
+#: see :func:`slide_cap`; a table fitted before the bound was fitted (eval/fit_p2m.py) uses this
 SLIDE_CAP_M = 8.0
 SUM_TOLERANCE = 0.05
 
@@ -449,6 +449,8 @@ class P2MModel:
     #: model never extrapolates (a perfect score 1.0 beyond every tuning sample is no proof)
     lo: np.ndarray | None = None
     hi: np.ndarray | None = None
+    #: the constant of :func:`slide_cap`, chosen with the table on the same tuning rows
+    slide_cap_m: float = SLIDE_CAP_M
 
     def logistic(self, X: np.ndarray) -> np.ndarray:
         X = np.asarray(X, float)
@@ -472,7 +474,8 @@ class P2MModel:
                "isotonic": (None if self.iso_x is None else
                             {"x": self.iso_x.tolist(), "y": self.iso_y.tolist()}),
                "missing": {k: MISSING[k] for k in self.features if k in MISSING},
-               "range": None if self.lo is None else {"lo": self.lo.tolist(), "hi": self.hi.tolist()}}
+               "range": None if self.lo is None else {"lo": self.lo.tolist(), "hi": self.hi.tolist()},
+               "slide_cap_m": float(self.slide_cap_m)}
         out.update(meta=self.meta)
         return out
 
@@ -489,13 +492,17 @@ class P2MModel:
                     None if iso is None else np.asarray(iso["x"], float),
                     None if iso is None else np.asarray(iso["y"], float), dict(d.get("meta") or {}),
                     None if rng is None else np.asarray(rng["lo"], float),
-                    None if rng is None else np.asarray(rng["hi"], float))
+                    None if rng is None else np.asarray(rng["hi"], float),
+                    float(d.get("slide_cap_m", SLIDE_CAP_M)))
         except (KeyError, TypeError, ValueError) as e:
             if isinstance(e, ConfigError):
                 raise
             raise ConfigError(f"{where}: malformed p_2m table ({type(e).__name__}: {e})") from None
         if not (len(m.mean) == len(m.scale) == len(m.coef) == len(feats)):
             raise ConfigError(f"{where}: mean/scale/coef need {len(feats)} values each")
+        if not (math.isfinite(m.slide_cap_m) and m.slide_cap_m > 0.0):
+            raise ConfigError(f"{where}: slide_cap_m must be a positive number of metres, "
+                              f"got {d.get('slide_cap_m')!r}")
         return m
 
 
@@ -544,7 +551,8 @@ def _isotonic(p: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_model(X: np.ndarray, y: np.ndarray, *, features: Sequence[str] = FEATURES, l2: float = 1e-2,
-              isotonic: np.ndarray | None = None, meta: Mapping | None = None) -> P2MModel:
+              isotonic: np.ndarray | None = None, meta: Mapping | None = None,
+              slide_cap_m: float = SLIDE_CAP_M) -> P2MModel:
     """Fit the table on features ``X`` (n, k) and labels ``y`` (within 2 m).
 
     ``isotonic``: out-of-fold logistic probabilities of the same samples; when given, an
@@ -562,7 +570,8 @@ def fit_model(X: np.ndarray, y: np.ndarray, *, features: Sequence[str] = FEATURE
     ix = iy = None
     if isotonic is not None:
         ix, iy = _isotonic(np.asarray(isotonic, float), y)
-    return P2MModel(tuple(features), mean, scale, coef, b, ix, iy, dict(meta or {}), X.min(axis=0), X.max(axis=0))
+    return P2MModel(tuple(features), mean, scale, coef, b, ix, iy, dict(meta or {}), X.min(axis=0), X.max(axis=0),
+                    float(slide_cap_m))
 
 
 # -- tables and the localizer's hook -------------------------------------------------------------
@@ -681,19 +690,19 @@ def load_area_correction(config) -> AreaCorrection | None:
     return None if path is None else _load_area(str(path), _stamp(path))
 
 
-def slide_cap(features: dict) -> float:
+def slide_cap(features: Mapping[str, float], cap_m: float = SLIDE_CAP_M) -> float:
     """Upper bound of p_2m from how far the score stays at its peak along the heading.
 
     ``along_m`` is the rms along-heading spread of the placements scoring within 0.03 of the
     peak; for a plateau of length L it is L / sqrt(12). A pose on such a plateau is one of
     about L / 4 m equally good placements (a 2 m radius covers 4 m of it), so it cannot be
-    more probable than ``SLIDE_CAP_M / L``. The fitted tables barely use ``along_m`` (long
-    plateaus are rare on the tuning seeds), so a road the query sees as uniform needs this
-    rule; ``SLIDE_CAP_M`` = 8 is the mildest of 2 / 4 / 6 / 8 that bounds such a road
-    (tests/test_trust.py) and costs the least on the tuning rows (eval/results/p2m_notes.md).
+    more probable than ``cap_m / L``. The fitted tables barely use ``along_m`` (long plateaus
+    are rare on the tuning seeds), so a road the query sees as uniform needs this rule.
+    ``cap_m`` is the table's ``slide_cap_m``, chosen by eval/fit_p2m.py on the tuning rows
+    out of fold: the smallest constant whose calibration is as good as the best one's.
     """
     length = 2.0 * math.sqrt(3.0) * max(float(features.get("along_m", 0.0)), 1e-6)
-    return min(1.0, SLIDE_CAP_M / length)
+    return min(1.0, cap_m / length)
 
 
 def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float, float]]
@@ -739,7 +748,7 @@ def assess(result, window, config):
     if not ev.features:
         return replace(result, p_2m=0.0, hypotheses=())
     pose = best_pose(result)
-    p_model = min(model.p(ev.features), slide_cap(ev.features))
+    p_model = min(model.p(ev.features), slide_cap(ev.features, model.slide_cap_m))
     p, hyps = _coherent(pose, p_model, [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
     area = load_area_correction(config)
     scale = search_scale(window) if area is not None else 0.0

@@ -16,7 +16,8 @@ Each sample is localized with ``calibration=none``; :func:`bevclassic.integrity.
 gives the features of the best pose, the label is "within 2 m of the truth". The fit:
 standardised features, L2 logistic regression (the strength picked by grouped
 cross-validation over the datasets), then isotonic recalibration on the out-of-fold
-logistic probabilities when that measures better (ECE + Brier, out of fold).
+logistic probabilities when that measures better (ECE + Brier, out of fold); last, the constant
+of ``integrity.slide_cap`` on the same out-of-fold probabilities (``choose_slide_cap``).
 Datasets and feature tables are cached under ``runs/p2m`` (``--work``); everything is
 deterministic (fixed seeds, fixed folds).
 """
@@ -72,6 +73,11 @@ SETS = {
 PRESET = {"fast": "fast", "lidar": "lidar"}
 L2_GRID = (1e-3, 1e-2, 3e-2, 1e-1, 3e-1)
 FOLDS = 5
+#: constants of integrity.slide_cap tried; the smallest whose out-of-fold ECE + Brier is within
+#: SLIDE_CAP_TOLERANCE of the best is kept (the stricter bound when the rows cannot tell them apart:
+#: long uniform roads, which the bound is for, are rare in tuning data)
+SLIDE_CAP_GRID = (4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0)
+SLIDE_CAP_TOLERANCE = 0.002
 
 
 def build(spec, data: Path, work: Path) -> Path:
@@ -184,12 +190,27 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     logistic_score = scores[l2][0]
     iso_score = calibration_error(p_iso, y) + float(np.mean((p_iso - y) ** 2))
     use_iso = iso_score < logistic_score
+    cap_m, cap_scores = choose_slide_cap(p_iso if use_iso else p_oof, y, X)
     report = {"l2": l2, "cv_logistic": {"ece": calibration_error(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
               "cv_isotonic": {"ece": calibration_error(p_iso, y), "brier": float(np.mean((p_iso - y) ** 2))},
-              "isotonic": bool(use_iso)}
+              "isotonic": bool(use_iso), "slide_cap_m": cap_m, "cv_slide_cap": cap_scores}
     model = integrity.fit_model(X, y, l2=l2, isotonic=p_oof if use_iso else None,
-                                meta={**meta, "cv": report})
+                                meta={**meta, "cv": report}, slide_cap_m=cap_m)
     return model, report
+
+
+def choose_slide_cap(p: np.ndarray, y: np.ndarray, X: np.ndarray) -> tuple[float, dict]:
+    """(constant, {constant: out-of-fold ECE + Brier}) of integrity.slide_cap for out-of-fold
+    probabilities ``p`` of the rows ``X``: the bound applied as the localizer applies it."""
+    along = X[:, integrity.FEATURES.index("along_m")]
+    scores = {}
+    for c in SLIDE_CAP_GRID:
+        cap = np.array([integrity.slide_cap({"along_m": a}, c) for a in along])
+        q = np.minimum(p, cap)
+        scores[c] = round(calibration_error(q, y) + float(np.mean((q - y) ** 2)), 6)
+    best = min(scores.values())
+    chosen = min(c for c, v in scores.items() if v <= best + SLIDE_CAP_TOLERANCE)
+    return chosen, {str(c): v for c, v in scores.items()}
 
 
 def ablation(tables, fam: str) -> None:
@@ -311,7 +332,8 @@ def main(argv=None) -> int:
         coefs = ", ".join(f"{k} {c:+.2f}" for k, c in zip(model.features, model.coef))
         print(f"{fam}: n={len(y)} within 2 m {y.mean():.3f}; l2={rep['l2']}; out-of-fold ECE logistic "
               f"{rep['cv_logistic']['ece']:.3f} / +isotonic {rep['cv_isotonic']['ece']:.3f} -> "
-              f"{'isotonic' if rep['isotonic'] else 'logistic'}; wrote {out} ({time.time() - t0:.0f} s)\n"
+              f"{'isotonic' if rep['isotonic'] else 'logistic'}; slide cap {rep['slide_cap_m']:g} m; wrote {out} "
+              f"({time.time() - t0:.0f} s)\n"
               f"  coefficients: {coefs}", flush=True)
     return 0
 

@@ -79,6 +79,7 @@ def test_committed_table_is_the_fit_of_its_committed_rows(family):
     committed = _model(family)
     refit, report = fit.select_and_fit(X, (err <= 2.0).astype(float), rows["groups"], {})
     assert report["l2"] == committed.meta["cv"]["l2"] and report["isotonic"] is committed.meta["cv"]["isotonic"]
+    assert refit.slide_cap_m == committed.slide_cap_m == committed.meta["cv"]["slide_cap_m"]
     np.testing.assert_allclose(refit.coef, committed.coef, atol=1e-9)
     np.testing.assert_allclose(refit.predict(X), committed.predict(X), atol=1e-9)
     assert committed.meta["n"] == len(X)

@@ -1,0 +1,62 @@
+"""Session 20: the slide cap's constant is fitted with the p_2m table and read from it."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bevclassic import integrity
+from bevclassic.errors import ConfigError
+from _eval_modules import load_eval
+
+
+def _rows(n: int, along_capped: float, capped_right: float, seed: int = 0):
+    """Rows whose only evidence is along_m: most are uncapped (along 0.3 m, right 95 %), a fifth
+    sit on a plateau of along_capped m, right with probability capped_right."""
+    rng = np.random.default_rng(seed)
+    X = np.zeros((n, len(integrity.FEATURES)))
+    ia = integrity.FEATURES.index("along_m")
+    capped = rng.random(n) < 0.2
+    X[:, ia] = np.where(capped, along_capped, 0.3)
+    y = np.where(capped, rng.random(n) < capped_right, rng.random(n) < 0.95).astype(float)
+    p = np.where(capped, 0.9, 0.95)  # what an along-blind model would say
+    return X, y, p
+
+
+def test_fitted_cap_follows_how_often_plateau_answers_are_right():
+    fit = load_eval("fit_p2m")
+    # a 40 m plateau (along 11.5 m): the cap 4 / 40 = 0.1 ... 32 / 40 = 0.8
+    X, y, p = _rows(4000, 40.0 / (2 * math.sqrt(3)), capped_right=0.1)
+    strict, scores = fit.choose_slide_cap(p, y, X)
+    assert strict == 4.0, scores
+    X, y, p = _rows(4000, 40.0 / (2 * math.sqrt(3)), capped_right=0.6)
+    mild, scores = fit.choose_slide_cap(p, y, X)
+    # 0.6 of the plateau answers are right: the bound that gives them p near 0.6 is 24 m
+    assert mild in (16.0, 24.0), scores
+    # the same rows with no plateau at all: every constant ties, the strictest is kept
+    X[:, integrity.FEATURES.index("along_m")] = 0.3
+    tie, _ = fit.choose_slide_cap(p, y, X)
+    assert tie == min(fit.SLIDE_CAP_GRID)
+
+
+def test_table_carries_its_slide_cap_and_assess_uses_it():
+    d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
+    m = integrity.P2MModel.from_dict(d)
+    assert m.slide_cap_m == d["slide_cap_m"] == d["meta"]["cv"]["slide_cap_m"]
+    feats = dict(zip(m.features, m.mean), along_m=20.0)  # a 69 m plateau
+    assert integrity.slide_cap(feats, m.slide_cap_m) == pytest.approx(m.slide_cap_m / (2 * math.sqrt(3) * 20.0))
+    # a table written before the constant was fitted keeps the old bound
+    old = {k: v for k, v in d.items() if k != "slide_cap_m"}
+    assert integrity.P2MModel.from_dict(old).slide_cap_m == integrity.SLIDE_CAP_M
+    round_trip = integrity.P2MModel.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert round_trip.slide_cap_m == m.slide_cap_m
+
+
+@pytest.mark.parametrize("bad", [0, -8, "eight", float("nan"), None])
+def test_bad_slide_cap_in_a_table_is_a_config_error(bad):
+    d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
+    d["slide_cap_m"] = bad
+    with pytest.raises(ConfigError, match="slide_cap_m|malformed"):
+        integrity.P2MModel.from_dict(d, where="t.json")
