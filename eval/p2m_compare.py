@@ -6,8 +6,9 @@
 Reads the cached feature tables of ``fit_p2m.py``'s sets (``runs/p2m/features``; run ``fit_p2m.py``
 first). The other table is applied as it is; the committed one is scored out of fold (``fit_p2m``'s
 folds and its chosen l2), so neither is scored on rows it was fitted on, except the other table on its
-own sets (marked). Raw model probabilities, before the hypotheses' tie rule. Rows: those of sets the
-other table was not fitted on, those it was, and the single-frame synthetic noisy ones.
+own sets (marked). The model probabilities bounded by each table's own slide cap, as the localizer
+bounds them, before the hypotheses' tie rule. Rows: those of sets the other table was not fitted on,
+those it was, and the single-frame synthetic noisy ones.
 """
 from __future__ import annotations
 
@@ -48,8 +49,13 @@ def main(argv=None) -> int:
     err = np.array([e for t in tables for e in t["errors_m"]], float).round(3)
     y = (err <= 2.0).astype(float)
     groups = [t["set"] for t in tables for _ in t["rows"]]
-    p_other = other.predict(X)
-    p_mine = out_of_fold(X, y, groups, mine_d["meta"]["cv"]["l2"])
+    along = X[:, integrity.FEATURES.index("along_m")]
+
+    def bounded(p: np.ndarray, table: integrity.P2MModel) -> np.ndarray:
+        return np.minimum(p, [integrity.slide_cap({"along_m": a}, table.slide_cap_m) for a in along])
+
+    p_other = bounded(other.predict(X), other)
+    p_mine = bounded(out_of_fold(X, y, groups, mine_d["meta"]["cv"]["l2"]), integrity.P2MModel.from_dict(mine_d))
     g = np.array(groups)
     masks = [("rows of sets the other table was not fitted on", ~np.isin(g, list(fitted_on))),
              ("rows of sets it was fitted on (in sample for it)", np.isin(g, list(fitted_on))),
