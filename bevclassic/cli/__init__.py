@@ -31,7 +31,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "localize": ("bevclassic.cli.localize", "field-debugging bundle for one sample"),
     "presets": ("bevclassic.cli.presets", "list the localizer presets"),
     "plugins": ("bevclassic.cli.plugins", "list segmenters, retrievers and aligners with their options"),
-    "map": ("bevclassic.cli.map", "render vector maps (nuScenes, GeoJSON, AV2, Lanelet2) to base maps"),
+    "map": ("bevclassic.cli.map", "summarise or render vector maps (nuScenes, GeoJSON, AV2, Lanelet2, "
+                                     "OpenStreetMap) to base maps"),
     "dataset": ("bevclassic.cli.dataset", "build datasets from nuScenes, Argoverse 2 or a vector map"),
     "bev": ("bevclassic.cli.bev", "build a BEV raster from a sample's sensors or a point cloud"),
     "train-retriever": ("bevclassic.cli.train_retriever", "train the learned cross-attention retriever"),

@@ -23,7 +23,9 @@ def add_arguments(p):
     p.add_argument("--seed", type=non_negative_int, default=7, help="town and sample seed (default 7)")
     p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
                    help="eval processes (default: 2, or 1 on a one-CPU machine)")
-    p.add_argument("--preset", default=None, help="preset (default: the default preset)")
+    p.add_argument("--preset", default=None,
+                   help="preset name (see `bevclassic presets`), a JSON config file or an eval run folder; "
+                        "default: fast")
     p.add_argument("--fresh", action="store_true",
                    help="delete the demo's data/, eval/ and localize/ in OUT first (default: reuse the synthetic "
                         "dataset it generated before; the evaluation always runs again)")
