@@ -36,7 +36,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("bevclassic.cli.dataset", "build datasets from nuScenes, Argoverse 2 or a vector map"),
     "bev": ("bevclassic.cli.bev", "build a BEV raster from a sample's sensors or a point cloud"),
     "train-retriever": ("bevclassic.cli.train_retriever", "train the learned cross-attention retriever"),
-    "index": ("bevclassic.cli.index", "build the retrieval index of a map (or of every map of a dataset) ahead of time"),
+    "index": ("bevclassic.cli.index",
+              "build the retrieval index of a map (or of every map of a dataset) ahead of time"),
 }
 
 
