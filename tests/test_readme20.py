@@ -292,6 +292,9 @@ def test_headline_table_numbers_are_the_cited_tables():
             assert [_pct(c[0]) for c in cells] == row[4:8], (what, table, row)
             checked += 1
     assert checked == 6, rows
+    # the code the synthetic rows were measured with, as the README names it
+    code = re.search(r"^Code: commit ([0-9a-f]+)", pipeline, re.M).group(1)
+    assert f"`pipeline.md`: `fast` at commit {code}" in _section("Results")
 
 
 def test_readme_area_correction_numbers_are_p2m_area_md():
