@@ -313,3 +313,16 @@ def test_readme_says_up_to_which_area_the_place_search_equals_the_windows():
             break
         equal_to = float(row[1])
     assert f"Up to {equal_to:.1f} km2 the place search equals the" in _readme()
+
+
+def test_readme_speed_numbers_are_speed_session19_md():
+    rows = {r[0]: r for r in _md_table((RESULTS / "speed_session19.md").read_text(encoding="utf-8"), "tree")}
+    # tree, segment, fuse, prepare, retrieve, align, integrity, total (median), total (mean), ...
+    after, paired = rows["after"], rows["paired"]
+    quoted = re.search(r"takes (\d+) ms by the median \(retrieve (\d+), align (\d+), p_2m (\d+)\) on\s+"
+                       r"`speed_session19.md`'s (\d+) noisy and clean queries, ([\d.]+)x the tree", _readme())
+    assert quoted, "README.md's speed sentence changed: update this test with it"
+    total, retrieve, align, p_2m, n, ratio = quoted.groups()
+    assert [total, retrieve, align, p_2m] == [f"{float(after[i]):.0f}" for i in (7, 4, 5, 6)]
+    assert ratio == paired[7]
+    assert f"{n} samples" in (RESULTS / "speed_session19.md").read_text(encoding="utf-8")
