@@ -152,8 +152,11 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     Returns
     -------
     LocalizationResult
-        ``.ok``, ``.pose`` (:class:`~bevclassic.geometry.Pose2D`, world frame), ``.p_2m``,
-        ``.hypotheses``, ``.reason`` when not ok.
+        ``.ok`` (a pose was found), ``.pose`` (:class:`~bevclassic.geometry.Pose2D`, world frame),
+        ``.p_2m``, ``.hypotheses``, ``.reason`` when not ok. ``ok`` is not a decision to use the
+        pose: ``bevclassic localize`` calls it ACCEPT when ``ok and p_2m >= accept_p_2m`` (0.9 by
+        default; a feature-matching aligner's p_2m is not calibrated, and with ``calibration``
+        ``none`` p_2m is 0 and there are no hypotheses).
     """
     from .grid import SearchGrid, grid_spec
     from .localizer import Localizer

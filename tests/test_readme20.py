@@ -326,3 +326,16 @@ def test_readme_speed_numbers_are_speed_session19_md():
     assert [total, retrieve, align, p_2m] == [f"{float(after[i]):.0f}" for i in (7, 4, 5, 6)]
     assert ratio == paired[7]
     assert f"{n} samples" in (RESULTS / "speed_session19.md").read_text(encoding="utf-8")
+
+
+def test_localize_docstring_on_calibration_none(monkeypatch, capsys):
+    """bc.localize's docstring: with calibration none p_2m is 0 and there are no hypotheses (so no
+    ACCEPT by the README's rule), while the pose is still found."""
+    import bevclassic as bc
+
+    assert "``none`` p_2m is 0 and there are no hypotheses" in " ".join(bc.localize.__doc__.split())
+    ns, code, _ = _run_python_example(monkeypatch, capsys)
+    result = bc.localize(ns["query"], ns["bits"], resolution=0.5, bounds=ns["bounds"], window=(50, 50, 550, 550),
+                         overrides={"calibration": "none"})
+    assert result.ok and result.p_2m == 0.0 and result.hypotheses == ()
+    assert result.pose.distance(bc.Pose2D(301.0, 272.0, 1.2)) < 2.0
