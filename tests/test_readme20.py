@@ -339,3 +339,12 @@ def test_localize_docstring_on_calibration_none(monkeypatch, capsys):
                          overrides={"calibration": "none"})
     assert result.ok and result.p_2m == 0.0 and result.hypotheses == ()
     assert result.pose.distance(bc.Pose2D(301.0, 272.0, 1.2)) < 2.0
+
+
+def test_readme_names_every_place_search_stage_in_order():
+    from bevclassic.retrieval.place_search import PLACE_STAGES
+
+    named = re.search(r"\(`place_search.stage`: found, else (.*?), as\s", _readme(), re.S)
+    assert named, "README.md no longer lists the place search's stages"
+    stages = [w.strip() for w in re.split(r",\s*|\s+or\s+", " ".join(named.group(1).split()))]
+    assert ["found", *stages] == list(PLACE_STAGES)
