@@ -43,3 +43,9 @@ def __getattr__(name: str):
         globals()[name] = value
         return value
     raise AttributeError(f"module 'bevclassic' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    # the lazy names too: a notebook's `bc.<TAB>` offered no localize, Localizer, Dataset or evaluate until
+    # each had been used once (listing them imports nothing)
+    return sorted(set(globals()) | set(__all__))

@@ -348,3 +348,18 @@ def test_readme_names_every_place_search_stage_in_order():
     assert named, "README.md no longer lists the place search's stages"
     stages = [w.strip() for w in re.split(r",\s*|\s+or\s+", " ".join(named.group(1).split()))]
     assert ["found", *stages] == list(PLACE_STAGES)
+
+
+def test_dir_lists_the_lazy_api_names_without_importing_them():
+    """The README's names (bc.localize, bc.Localizer, bc.Dataset, ...) are what a notebook's completion offers,
+    and listing them loads none of the heavy modules."""
+    import subprocess
+    import sys
+
+    code = ("import sys, bevclassic as bc; names = dir(bc); "
+            "missing = [n for n in bc.__all__ if n not in names]; "
+            "heavy = [m for m in ('cv2', 'scipy', 'bevclassic.localizer', 'bevclassic.evaluation') "
+            "if m in sys.modules]; "
+            "print(missing, heavy); sys.exit(bool(missing or heavy))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 0, r.stdout + r.stderr
