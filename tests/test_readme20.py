@@ -363,3 +363,23 @@ def test_dir_lists_the_lazy_api_names_without_importing_them():
             "print(missing, heavy); sys.exit(bool(missing or heavy))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_every_flag_the_readme_mentions_exists():
+    """Prose included (`validate --json`, `--allow-outside-paths`, `--camera-set`): each --flag is an option of a
+    bevclassic command, of an eval/ script the README runs, or of dask's own scheduler / worker commands."""
+    from bevclassic.cli import build_parser
+
+    def options(parser, acc):
+        for action in parser._actions:
+            acc.update(action.option_strings)
+        for sub in _subparsers(parser).values():
+            options(sub, acc)
+        return acc
+
+    known = options(build_parser(), set())
+    scripts = {m for f in (REPO / "eval").glob("*.py")
+               for m in re.findall(r"add_argument\(\s*\"(--[\w-]+)\"", f.read_text(encoding="utf-8"))}
+    dask = {"--port", "--nworkers", "--nthreads"}  # the Dask section's `dask scheduler` / `dask worker` lines
+    mentioned = set(re.findall(r"(?<![\w-])(--[a-z][\w-]*)", _readme()))
+    assert mentioned - known - scripts - dask == set()
