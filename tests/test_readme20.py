@@ -383,3 +383,26 @@ def test_every_flag_the_readme_mentions_exists():
     dask = {"--port", "--nworkers", "--nthreads"}  # the Dask section's `dask scheduler` / `dask worker` lines
     mentioned = set(re.findall(r"(?<![\w-])(--[a-z][\w-]*)", _readme()))
     assert mentioned - known - scripts - dask == set()
+
+
+def _headings() -> list[str]:
+    out, fenced = [], False
+    for line in _readme().splitlines():
+        if line.startswith("```"):
+            fenced = not fenced
+        elif not fenced and (m := re.match(r"#+ (.*)", line)):
+            out.append(m.group(1).strip())
+    return out
+
+
+def test_readme_links_to_its_own_sections_resolve():
+    """The contents line and the cross-references: each #anchor is a heading's slug as GitHub makes it
+    (lower case, punctuation but - and _ dropped, spaces to hyphens)."""
+    slugs = {re.sub(r"[^\w\- ]", "", h.lower()).replace(" ", "-") for h in _headings()}
+    anchors = re.findall(r"\]\(#([^)]+)\)", _readme())
+    assert len(anchors) >= 15, anchors
+    assert sorted(set(anchors) - slugs) == []
+    # the contents line names every top-level section
+    contents = _readme().split("Contents:", 1)[1].split("\n\n", 1)[0]
+    tops = [h for h in _headings() if f"\n## {h}\n" in _readme()]
+    assert all(re.sub(r"[^\w\- ]", "", h.lower()).replace(" ", "-") in contents for h in tops), tops
