@@ -500,7 +500,8 @@ class P2MModel:
             raise ConfigError(f"{where}: malformed p_2m table ({type(e).__name__}: {e})") from None
         if not (len(m.mean) == len(m.scale) == len(m.coef) == len(feats)):
             raise ConfigError(f"{where}: mean/scale/coef need {len(feats)} values each")
-        if not (math.isfinite(m.slide_cap_m) and m.slide_cap_m > 0.0):
+        raw = d.get("slide_cap_m", SLIDE_CAP_M)
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not (math.isfinite(raw) and raw > 0.0):
             raise ConfigError(f"{where}: slide_cap_m must be a positive number of metres, "
                               f"got {d.get('slide_cap_m')!r}")
         return m

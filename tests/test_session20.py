@@ -54,7 +54,7 @@ def test_table_carries_its_slide_cap_and_assess_uses_it():
     assert round_trip.slide_cap_m == m.slide_cap_m
 
 
-@pytest.mark.parametrize("bad", [0, -8, "eight", float("nan"), None])
+@pytest.mark.parametrize("bad", [0, -8, "eight", "8", True, float("nan"), float("inf"), None])
 def test_bad_slide_cap_in_a_table_is_a_config_error(bad):
     d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
     d["slide_cap_m"] = bad
