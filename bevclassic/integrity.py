@@ -66,7 +66,8 @@ from .geometry import Pose2D, wrap_angle
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
            "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "load_model", "fit_model",
-           "best_pose", "CALIBRATION_DIR", "AreaCorrection", "load_area_correction", "search_scale", "WINDOW_KM2"]
+           "best_pose", "slide_cap", "slide_caps", "CALIBRATION_DIR", "AreaCorrection", "load_area_correction",
+           "search_scale", "WINDOW_KM2"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parent / "calibration"
 
@@ -433,6 +434,14 @@ def evidence(result, window) -> Evidence:
 
 
 # -- the model --------------------------------------------------------------------------------
+def _slide_cap_m(raw, where: str) -> float:
+    """A table's ``slide_cap_m``: a JSON number of metres, at least 0.5 (a plateau's L / 4 m
+    placements are 4 m apart, so a bound under a metre would hold every pose to almost 0)."""
+    if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not (math.isfinite(raw) and raw >= 0.5):
+        raise ConfigError(f"{where}: slide_cap_m must be a number of metres >= 0.5, got {raw!r}")
+    return float(raw)
+
+
 @dataclass(frozen=True)
 class P2MModel:
     """Standardised features -> logistic regression -> (optional) isotonic map, as a table."""
@@ -468,6 +477,20 @@ class P2MModel:
     def p(self, features: Mapping[str, float]) -> float:
         return float(self.predict(np.array([[float(features[k]) for k in self.features]]))[0])
 
+    def p_bounded(self, features: Mapping[str, float]) -> float:
+        """:meth:`p` bounded by :func:`slide_cap` at this table's constant: the answer's
+        probability before the hypotheses' rules (:func:`assess`)."""
+        return min(self.p(features), slide_cap(features, self.slide_cap_m))
+
+    def bounded(self, X: np.ndarray) -> np.ndarray:
+        """:meth:`p_bounded` of each row of ``X`` (columns in ``features`` order; a table without
+        ``along_m`` among its features is not bounded)."""
+        X = np.atleast_2d(np.asarray(X, float))
+        p = self.predict(X)
+        if "along_m" not in self.features:
+            return p
+        return np.minimum(p, slide_caps(X[:, self.features.index("along_m")], self.slide_cap_m))
+
     def to_dict(self) -> dict:
         out = {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
                "coef": self.coef.tolist(), "intercept": float(self.intercept),
@@ -493,17 +516,13 @@ class P2MModel:
                     None if iso is None else np.asarray(iso["y"], float), dict(d.get("meta") or {}),
                     None if rng is None else np.asarray(rng["lo"], float),
                     None if rng is None else np.asarray(rng["hi"], float),
-                    float(d.get("slide_cap_m", SLIDE_CAP_M)))
+                    _slide_cap_m(d.get("slide_cap_m", SLIDE_CAP_M), where))
         except (KeyError, TypeError, ValueError) as e:
             if isinstance(e, ConfigError):
                 raise
             raise ConfigError(f"{where}: malformed p_2m table ({type(e).__name__}: {e})") from None
         if not (len(m.mean) == len(m.scale) == len(m.coef) == len(feats)):
             raise ConfigError(f"{where}: mean/scale/coef need {len(feats)} values each")
-        raw = d.get("slide_cap_m", SLIDE_CAP_M)
-        if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not (math.isfinite(raw) and raw > 0.0):
-            raise ConfigError(f"{where}: slide_cap_m must be a positive number of metres, "
-                              f"got {d.get('slide_cap_m')!r}")
         return m
 
 
@@ -706,6 +725,11 @@ def slide_cap(features: Mapping[str, float], cap_m: float = SLIDE_CAP_M) -> floa
     return min(1.0, cap_m / length)
 
 
+def slide_caps(along_m, cap_m: float = SLIDE_CAP_M) -> np.ndarray:
+    """:func:`slide_cap` of each value of ``along_m`` (an array of rows)."""
+    return np.array([slide_cap({"along_m": float(a)}, cap_m) for a in np.ravel(along_m)])
+
+
 def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float, float]]
               ) -> tuple[float, list]:
     """(p of the answer, hypotheses) from (pose, model p, score gap to the answer) runners-up.
@@ -749,7 +773,7 @@ def assess(result, window, config):
     if not ev.features:
         return replace(result, p_2m=0.0, hypotheses=())
     pose = best_pose(result)
-    p_model = min(model.p(ev.features), slide_cap(ev.features, model.slide_cap_m))
+    p_model = model.p_bounded(ev.features)
     p, hyps = _coherent(pose, p_model, [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
     area = load_area_correction(config)
     scale = search_scale(window) if area is not None else 0.0

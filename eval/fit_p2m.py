@@ -180,13 +180,7 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
         scores[l2] = (calibration_error(p, y) + float(np.mean((p - y) ** 2)), p)
     l2 = min(scores, key=lambda k: scores[k][0])
     p_oof = scores[l2][1]
-    # isotonic after logistic, judged out of fold: fit the isotonic map on all folds but one
-    folds = np.arange(len(y)) % FOLDS
-    p_iso = np.zeros(len(y))
-    for f in range(FOLDS):
-        tr, te = folds != f, folds == f
-        ix, iy = integrity._isotonic(p_oof[tr], y[tr])
-        p_iso[te] = np.interp(p_oof[te], ix, iy)
+    p_iso = cross_fitted_isotonic(p_oof, y)
     logistic_score = scores[l2][0]
     iso_score = calibration_error(p_iso, y) + float(np.mean((p_iso - y) ** 2))
     use_iso = iso_score < logistic_score
@@ -199,14 +193,35 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     return model, report
 
 
+def cross_fitted_isotonic(p_oof: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The isotonic map after the logistic model, judged out of fold: each fold's map is
+    fitted on the other folds' out-of-fold logistic probabilities."""
+    folds = np.arange(len(y)) % FOLDS
+    p_iso = np.zeros(len(y))
+    for f in range(FOLDS):
+        tr, te = folds != f, folds == f
+        ix, iy = integrity._isotonic(p_oof[tr], y[tr])
+        p_iso[te] = np.interp(p_oof[te], ix, iy)
+    return p_iso
+
+
+def oof_bounded(X, y, groups, cv: dict) -> np.ndarray:
+    """Out-of-fold probabilities of a table fitted with ``cv`` (its ``meta["cv"]``: l2, isotonic,
+    slide cap) on these rows, bounded as the localizer bounds them."""
+    p = out_of_fold(X, y, groups, cv["l2"])
+    if cv.get("isotonic"):
+        p = cross_fitted_isotonic(p, y)
+    along = X[:, integrity.FEATURES.index("along_m")]
+    return np.minimum(p, integrity.slide_caps(along, cv.get("slide_cap_m", integrity.SLIDE_CAP_M)))
+
+
 def choose_slide_cap(p: np.ndarray, y: np.ndarray, X: np.ndarray) -> tuple[float, dict]:
     """(constant, {constant: out-of-fold ECE + Brier}) of integrity.slide_cap for out-of-fold
     probabilities ``p`` of the rows ``X``: the bound applied as the localizer applies it."""
     along = X[:, integrity.FEATURES.index("along_m")]
     scores = {}
     for c in SLIDE_CAP_GRID:
-        cap = np.array([integrity.slide_cap({"along_m": a}, c) for a in along])
-        q = np.minimum(p, cap)
+        q = np.minimum(p, integrity.slide_caps(along, c))
         scores[c] = round(calibration_error(q, y) + float(np.mean((q - y) ** 2)), 6)
     best = min(scores.values())
     chosen = min(c for c, v in scores.items() if v <= best + SLIDE_CAP_TOLERANCE)

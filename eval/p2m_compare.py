@@ -23,7 +23,7 @@ from bevclassic import integrity
 
 import _common
 from _common import REPO
-from fit_p2m import SETS, calibration_error, out_of_fold
+from fit_p2m import SETS, calibration_error, oof_bounded
 
 
 def _row(label: str, p: np.ndarray, y: np.ndarray, err: np.ndarray) -> tuple:
@@ -43,19 +43,21 @@ def main(argv=None) -> int:
     other = integrity.P2MModel.from_dict(other_d)
     mine_d = json.loads((integrity.CALIBRATION_DIR / f"{args.family}.json").read_text())
     fitted_on = {s["name"] for s in other_d.get("meta", {}).get("sets", [])}
-    tables = [json.loads((Path(args.work) / "features" / f"{s[0]}.json").read_text()) for s in SETS[args.family]]
+    tables = []
+    for s in SETS[args.family]:
+        path = Path(args.work) / "features" / f"{s[0]}.json"
+        t = json.loads(path.read_text())
+        if t.get("features") != list(integrity.FEATURES):
+            raise SystemExit(f"{path}: its columns {t.get('features')} are not this code's features "
+                             f"{list(integrity.FEATURES)}; run eval/fit_p2m.py --work {args.work} first")
+        tables.append(t)
     # as fit_p2m.py rounds them, so that the out-of-fold fit is the committed one's
     X = np.array([r for t in tables for r in t["rows"]], float).round(6)
     err = np.array([e for t in tables for e in t["errors_m"]], float).round(3)
     y = (err <= 2.0).astype(float)
     groups = [t["set"] for t in tables for _ in t["rows"]]
-    along = X[:, integrity.FEATURES.index("along_m")]
-
-    def bounded(p: np.ndarray, table: integrity.P2MModel) -> np.ndarray:
-        return np.minimum(p, [integrity.slide_cap({"along_m": a}, table.slide_cap_m) for a in along])
-
-    p_other = bounded(other.predict(X), other)
-    p_mine = bounded(out_of_fold(X, y, groups, mine_d["meta"]["cv"]["l2"]), integrity.P2MModel.from_dict(mine_d))
+    p_other = other.bounded(X[:, [integrity.FEATURES.index(f) for f in other.features]])
+    p_mine = oof_bounded(X, y, groups, mine_d["meta"]["cv"])
     g = np.array(groups)
     masks = [("rows of sets the other table was not fitted on", ~np.isin(g, list(fitted_on))),
              ("rows of sets it was fitted on (in sample for it)", np.isin(g, list(fitted_on))),

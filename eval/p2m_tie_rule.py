@@ -3,8 +3,9 @@
     PYTHONPATH=. .venv/bin/python eval/p2m_tie_rule.py
 
 Localizes tuning sets of eval/fit_p2m.py (seeds < 100; datasets cached under runs/p2m) and
-scores the answer's p_2m under three rules: the model alone, a cap of 1 / (1 + ties) counting
-only ties on the local surface (slide, flip), and the cap counting every tie (the default).
+scores the answer's p_2m under three rules: the model alone (bounded by its slide cap, as the
+localizer bounds it), a cap of 1 / (1 + ties) counting only ties on the local surface (slide,
+flip), and the cap counting every tie (the default).
 """
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ def main() -> int:
             pose = integrity.best_pose(r)
             if not ev.features:
                 continue
-            p = model.p(ev.features)
+            p = model.p_bounded(ev.features)
             local = sum(1 for h in ev.hypotheses if h[1] in ("slide", "flip") and h[3] >= -integrity.TIE_GAP)
             pa, _ = integrity._coherent(pose, p, [(h[0], model.p(h[2]), h[3]) for h in ev.hypotheses])
             out["model alone"].append(p)

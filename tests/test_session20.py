@@ -54,9 +54,29 @@ def test_table_carries_its_slide_cap_and_assess_uses_it():
     assert round_trip.slide_cap_m == m.slide_cap_m
 
 
-@pytest.mark.parametrize("bad", [0, -8, "eight", "8", True, float("nan"), float("inf"), None])
+@pytest.mark.parametrize("bad", [0, 0.1, -8, "eight", "8", True, float("nan"), float("inf"), None])
 def test_bad_slide_cap_in_a_table_is_a_config_error(bad):
     d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
     d["slide_cap_m"] = bad
-    with pytest.raises(ConfigError, match="slide_cap_m|malformed"):
+    with pytest.raises(ConfigError, match=r"t\.json: slide_cap_m must be a number of metres >= 0\.5, got"):
         integrity.P2MModel.from_dict(d, where="t.json")
+
+
+def test_localizer_bounds_p_2m_by_the_tables_own_slide_cap(tmp_path):
+    """The same straight-road query scored with the committed table and with a copy whose only
+    change is a strict slide cap: the copy's p_2m is held to that cap."""
+    from test_trust import WINDOW, _localize, _straight_road_window
+
+    from bevclassic.geometry import Pose2D
+
+    window, pose = _straight_road_window(), Pose2D(262.0, 250.0, 0.0)
+    _, r = _localize(window, pose)
+    d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
+    d["slide_cap_m"] = 0.5
+    strict = tmp_path / "strict.json"
+    strict.write_text(json.dumps(d))
+    _, s = _localize(window, pose, {"calibration": str(strict)})
+    assert s.pose is not None and s.pose.distance(r.pose) < 1e-9  # the same answer
+    bound = integrity.slide_cap(integrity.evidence(s, window).features, 0.5)
+    assert bound < 0.1 < r.p_2m
+    assert s.p_2m <= bound + 1e-9
