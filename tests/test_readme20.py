@@ -73,7 +73,7 @@ def _run_python_example(monkeypatch, capsys) -> tuple[dict, str, str]:
 
 def test_python_example_prints_the_line_its_comment_shows(monkeypatch, capsys):
     ns, code, out = _run_python_example(monkeypatch, capsys)
-    shown = re.search(r"^# (True|False) Pose2D\(x=([\d.]+)\.\.\., y=([\d.]+)\.\.\., yaw=([\d.]+)\.\.\.\) "
+    shown = re.search(r"^# (True|False) Pose2D\(x=(-?[\d.]+)\.\.\., y=(-?[\d.]+)\.\.\., yaw=(-?[\d.]+)\.\.\.\) "
                       r"p_2m=([\d.]+) (\d+)$", code, re.M)
     assert shown, "the example's print has no comment showing its output"
     ok, x, y, yaw, p_2m, n_hyp = shown.groups()
@@ -127,10 +127,10 @@ def test_package_docstring_example_runs(tmp_path, monkeypatch):
     write_dataset(tmp_path / "data" / "town", seed=3, samples=2, level="clean")
     bits = __import__("cv2").imread(str(REPO / "maps" / "demo_town.png"), -1)
     town = bc.as_map(bits, resolution=0.5, bounds=(0, 0, 600, 600))
-    query = bc.render_query(town, bc.Pose2D(301.0, 272.0, 1.2)).to_bitmask()
+    query = bc.render_query(town, bc.Pose2D(354.0, 411.0, -1.7)).to_bitmask()
     ns = {"query_bitmask": query, "map_bitmask": bits, "x0": 0, "y0": 0, "x1": 600, "y1": 600}
     exec(compile(code, "bevclassic/__init__.py", "exec"), ns)
-    assert ns["accept"] is True and ns["result"].pose.distance(bc.Pose2D(301.0, 272.0, 1.2)) < 2.0
+    assert ns["accept"] is True and ns["result"].pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 2.0
     assert ns["loc"].config.aligner.name == "ecc"  # bc.Localizer(bc.preset("accurate"))
     assert len(ns["ds"]) == 2
     run = ns["run"]
@@ -338,7 +338,7 @@ def test_localize_docstring_on_calibration_none(monkeypatch, capsys):
     result = bc.localize(ns["query"], ns["bits"], resolution=0.5, bounds=ns["bounds"], window=(50, 50, 550, 550),
                          overrides={"calibration": "none"})
     assert result.ok and result.p_2m == 0.0 and result.hypotheses == ()
-    assert result.pose.distance(bc.Pose2D(301.0, 272.0, 1.2)) < 2.0
+    assert result.pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 2.0
 
 
 def test_readme_names_every_place_search_stage_in_order():
