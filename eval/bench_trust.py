@@ -178,6 +178,19 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-cost", action="store_true", help="do not measure the CPU cost of p_2m")
     args = ap.parse_args(argv)
     data, work = Path(args.data), Path(args.work)
+    # a map a set needs but this machine lacks stops the run before the first set, not hours into it
+    from bench_realmaps import MAPS, map_path
+
+    for name in args.sets:
+        kind = unpack(SETS[name])[0]
+        for m in (REAL_MAPS if kind == "realmaps" else (kind,) if kind in MAPS else ()):
+            try:
+                if not map_path(MAPS[m][0], data).exists():
+                    raise FileNotFoundError(f"{map_path(MAPS[m][0], data)} not found")
+            except FileNotFoundError as e:
+                raise SystemExit(f"set {name!r} needs map {m}: {e}; leave it out with --sets") from None
+        if kind == "av2" and not (data / "av2-pit-7fab2350").is_dir():
+            raise SystemExit(f"set {name!r} needs the AV2 log {data / 'av2-pit-7fab2350'}; leave it out with --sets")
     rows = []
     for name in args.sets:
         r = run_set(name, SETS[name], data, work)
