@@ -328,11 +328,11 @@ class PyramidRetriever:
         min_channel_area_m2: float = 1.0
         max_candidates: int = 10
         #: windows of at least this area (km^2; < 0: never) are searched at the best places
-        #: by ring descriptor instead of exhaustively (a city map without window);
-        #: below ~4 km^2 the exhaustive search is about as fast and as accurate, above it
-        #: its cost grows with the area and look-alikes outrank the truth more often
-        #: (eval/results/city_scale.md)
-        place_search_min_km2: float = 4.0
+        #: by ring descriptor instead of exhaustively (a city map without window). From
+        #: 1 km^2 the place search finds more and costs less than the exhaustive search;
+        #: on the paper's 0.25 km^2 windows and maps under 1 km^2 the two are alike
+        #: (eval/results/city_scale_notes.md, session 20)
+        place_search_min_km2: float = 1.0
         place_rings: int = option(5, ge=1)
         place_harmonics: int = 2
         place_stride_m: float = option(8.0, gt=0.0)
