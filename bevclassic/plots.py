@@ -59,14 +59,19 @@ def error_cdf(path: Path, scores: Sequence[SampleScore]) -> Path:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     n = len(scores)
+    lo, hi = 0.05, 300.0
     err = np.sort([s.error_m for s in scores if math.isfinite(s.error_m)])
     if n and err.size:
-        ax.step(err, np.arange(1, err.size + 1) / n, where="post")
+        # from 0 at the left edge to the final fraction at the right one: a step curve ends at its last
+        # error, so errors all alike (or all below the axis, 0 m on a log scale) drew nothing at all
+        x = np.concatenate([[lo], np.clip(err, lo, hi), [hi]])
+        y = np.concatenate([[0.0], np.arange(1, err.size + 1) / n, [err.size / n]])
+        ax.step(x, y, where="post")
     for d in (1, 2, 5, 10):
         ax.axvline(d, color="0.8", lw=0.8, zorder=0)
     ax.set_xscale("log")
-    ax.set_xlim(0.05, 300)
-    ax.set_ylim(0, 1)
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(0, 1.04)  # a curve at 1.0 (every sample found) lay on the frame, unseen
     ax.set_xlabel("position error (m, log)")
     ax.set_ylabel("fraction of all samples")
     ax.set_title(f"error CDF (n={n})")

@@ -42,3 +42,43 @@ def test_mapping_option_values_given_as_text_numbers_are_read():
 
     r = registry.create("retriever", "pyramid", {"channels": {"walkway": "2"}})
     assert r.config.channels["walkway"] == 2.0 and isinstance(r.config.channels["walkway"], float)
+
+
+# --- plots: the error CDF of a run whose errors are all alike, or all below the axis -------------------
+def _cdf_line(monkeypatch, tmp_path, errors):
+    import math
+
+    from bevclassic import plots
+    from bevclassic.metrics import SampleScore
+
+    drawn = {}
+
+    def keep(fig, path):
+        drawn["ax"] = fig.axes[0]
+        fig.savefig(path)
+        return path
+    monkeypatch.setattr(plots, "_save", keep)
+    scores = [SampleScore(f"s{i}", False, False, None, None, math.isfinite(e), e, 0.0, 1.0, 0.1)
+              for i, e in enumerate(errors)]
+    plots.error_cdf(tmp_path / "cdf.png", scores)
+    ax = drawn["ax"]
+    assert len(ax.lines) == 1 + 4  # the curve, then the four recall thresholds
+    x, y = (np.asarray(v, float) for v in ax.lines[0].get_data())
+    return ax, x, y
+
+
+@pytest.mark.parametrize("errors, final", [
+    ([0.0] * 5, 1.0),                   # a perfect run: 0 m on a log axis drew nothing (an empty plot)
+    ([0.5] * 4 + [float("inf")], 0.8),  # errors all alike: a step curve of one x drew nothing
+    ([0.01, 0.3, 2.0, 40.0], 1.0),      # below the axis' 5 cm
+])
+def test_error_cdf_runs_across_the_axis_and_shows_every_found_sample(monkeypatch, tmp_path, errors, final):
+    ax, x, y = _cdf_line(monkeypatch, tmp_path, errors)
+    lo, hi = ax.get_xlim()
+    assert x[0] == pytest.approx(lo) and x[-1] == pytest.approx(hi)  # from the left edge to the right one
+    assert y[0] == 0.0 and y[-1] == pytest.approx(final)
+    assert np.all(x >= lo) and np.all(np.diff(y) >= 0)
+    assert ax.get_ylim()[1] > 1.0  # a curve at 1.0 lay on the frame, unseen
+    # the fraction at 1 m is the run's Recall@1 m
+    at_1m = y[np.searchsorted(x, 1.0, side="right") - 1]
+    assert at_1m == pytest.approx(np.mean(np.asarray(errors) <= 1.0))
