@@ -82,3 +82,31 @@ def test_error_cdf_runs_across_the_axis_and_shows_every_found_sample(monkeypatch
     # the fraction at 1 m is the run's Recall@1 m
     at_1m = y[np.searchsorted(x, 1.0, side="right") - 1]
     assert at_1m == pytest.approx(np.mean(np.asarray(errors) <= 1.0))
+
+
+# --- fusion: evidence tables are log-odds of a sane size; the fused posterior never overflows ---------
+@pytest.mark.parametrize("entry", [[1e30, -1e30], [1e38, 0.0], [0.0, -31.0]])
+def test_fusion_table_entries_past_any_measured_log_odds_are_refused(entry):
+    from bevclassic import registry
+
+    with pytest.raises(ConfigError) as e:  # ran: numpy printed "overflow encountered in exp"
+        registry.create("segmenter", "fusion", {"night": {"lidar": {"drivable_area": entry}}})
+    assert str(e.value).startswith("segmenter[fusion].night.lidar: drivable_area must be natural log-odds "
+                                   "within +-30")
+
+
+def test_fused_evidence_of_strong_sensors_is_a_posterior_without_overflow():
+    from bevclassic.fusion.evidence import MAX_LLR, ClassEvidence, fuse_evidence
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.raster import CLASSES, BEVRaster
+
+    frame = EgoFrame((8, 8), 0.5)
+    layers = np.zeros((len(CLASSES), 8, 8), np.float32)
+    layers[0, :4] = 1.0  # drivable ahead, none behind, said by all three sensors at full strength
+    r = BEVRaster(layers, CLASSES, frame, np.ones((8, 8), bool))
+    strong = ClassEvidence(drivable_area=(MAX_LLR, -MAX_LLR))
+    names = ("lidar", "camera", "camera_shadow")
+    with np.errstate(all="raise"):  # 3 x 30 log-odds: exp(90) is past float32's range
+        out = fuse_evidence({n: r for n in names}, {n: strong for n in names})
+    d = out.layer("drivable_area")
+    assert np.all(d[:4] == 1.0) and np.all(d[4:] < 1e-20) and out.valid.all()

@@ -36,6 +36,9 @@ __all__ = ["ClassEvidence", "ContextEvidence", "DEFAULT_TABLES", "fuse_evidence"
            "likelihood_ratios", "check_thresholds"]
 
 _NONE = (0.0, 0.0)
+#: the largest table entry: odds of 10^13 to 1 (the measured ones are below 6). Entries of 1e38 ran, the
+#: fused sum overflowed to inf (numpy printed an overflow warning) and stood for evidence nobody measured
+MAX_LLR = 30.0
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,9 @@ class ClassEvidence:
             ok = isinstance(v, tuple) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)
             if not ok or not all(np.isfinite(v)) or v[0] < 0 or v[1] > 0:
                 raise ValueError(f"{f.name} must be (LLR+ >= 0, LLR- <= 0), finite, got {v!r}")
+            if max(abs(v[0]), abs(v[1])) > MAX_LLR:
+                raise ValueError(f"{f.name} must be natural log-odds within +-{MAX_LLR:g} (the measured ones are "
+                                 f"below 6), got {v!r}")
 
     def get(self, cls: str) -> tuple[float, float]:
         return tuple(getattr(self, cls, _NONE))
@@ -217,7 +223,8 @@ def fuse_evidence(rasters: dict[str, BEVRaster], tables: dict[str, ClassEvidence
     # "no stop line" is still 0.48, not 0.5): on towns 5-7 zeroing the undecided classes
     # cost 14 samples against 6 won. A class that no sensor with a table entry looked at
     # reads 0, as in the sensors' own rasters, rather than a flat 0.5.
-    layers = np.where(valid & said, 1.0 / (1.0 + np.exp(-logodds)), 0.0).astype(np.float32)
+    # several sensors' sums may pass float32's exp range: the posterior is 0 or 1 there anyway
+    layers = np.where(valid & said, 1.0 / (1.0 + np.exp(-np.clip(logodds, -60.0, 60.0))), 0.0).astype(np.float32)
     return BEVRaster(layers, tuple(classes), frame, valid)
 
 
