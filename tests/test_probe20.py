@@ -110,3 +110,59 @@ def test_fused_evidence_of_strong_sensors_is_a_posterior_without_overflow():
         out = fuse_evidence({n: r for n in names}, {n: strong for n in names})
     d = out.layer("drivable_area")
     assert np.all(d[:4] == 1.0) and np.all(d[4:] < 1e-20) and out.valid.all()
+
+
+# --- bev: a camera's name (from the dataset) names its picture, and nothing outside --out ---------------
+@pytest.fixture(scope="module")
+def camera_dataset(tmp_path_factory):
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path_factory.mktemp("cams") / "d"
+    write_dataset(d, seed=41, samples=1, town_size_m=600.0, query_m=60.0, sensors=("lidar", "camera"))
+    return d
+
+
+def _renamed(src: Path, dst: Path, names: dict[int, str]) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    rec = json.loads((dst / "samples.jsonl").read_text().splitlines()[0])
+    for j, name in names.items():
+        rec["sensors"]["cameras"][j]["name"] = name
+    (dst / "samples.jsonl").write_text(json.dumps(rec) + "\n")
+    return dst
+
+
+def test_bev_camera_named_like_a_path_writes_inside_out_only(camera_dataset, tmp_path):
+    from bevclassic.cli import main
+
+    work = tmp_path / "work"
+    (work / "victim").mkdir(parents=True)
+    precious = work / "victim" / "notes.png"
+    precious.write_text("precious")
+    d = _renamed(camera_dataset, tmp_path / "d", {0: "../../../victim/notes"})
+    out = work / "b"
+    assert main(["bev", str(d), "--id", "synth41_00000", "--out", str(out), "-q"]) == 0
+    # was: save_rgb made b/camera_ipm_.. and wrote the camera's picture over work/victim/notes.png
+    assert precious.read_text() == "precious"
+    assert sorted(p.name for p in work.iterdir()) == ["b", "victim"]
+    assert all(p.is_file() for p in out.iterdir())  # no folder made inside --out either
+    listed = json.loads((out / "bev.json").read_text())["files"]
+    assert "camera_ipm__.._.._victim_notes.png" in listed
+    assert sorted(listed) == sorted(p.name for p in out.glob("*.png"))
+
+
+def test_bev_cameras_of_one_name_keep_a_picture_each(camera_dataset, tmp_path):
+    from bevclassic.cli import main
+
+    cams = json.loads((camera_dataset / "samples.jsonl").read_text().splitlines()[0])["sensors"]["cameras"]
+    assert len(cams) >= 3
+    d = _renamed(camera_dataset, tmp_path / "d", {j: "cam" for j in range(len(cams) - 1)} | {len(cams) - 1: "blend"})
+    out = tmp_path / "b"
+    assert main(["bev", str(d), "--id", "synth41_00000", "--out", str(out), "-q"]) == 0
+    # was: one camera_ipm_cam.png drawn over by each camera in turn, and "blend" over by the mosaic
+    ipm = sorted(p.name for p in out.glob("camera_ipm_*.png"))
+    expected = ["camera_ipm_cam.png"] + [f"camera_ipm_cam_{k}.png" for k in range(2, len(cams))]
+    assert ipm == sorted(expected + ["camera_ipm_blend.png", "camera_ipm_blend_2.png"])
+    pixels = {p.name: __import__("cv2").imread(str(out / p.name)).tobytes() for p in out.glob("camera_ipm_*.png")}
+    assert len(set(pixels.values())) == len(pixels)  # a picture each, none a copy of another

@@ -18,7 +18,21 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..segmentation.camera import CameraOutput
     from .quality import CameraQuality
 
-__all__ = ["camera_panels", "bev_arguments", "bev_panels"]
+__all__ = ["camera_panels", "bev_arguments", "bev_panels", "panel_key"]
+
+
+def panel_key(name: str, taken) -> str:
+    """``ipm_<name>`` as a file-name part: a camera's name comes from the dataset, and ``../../x`` in it wrote
+    ``camera_ipm_../../x.png`` outside the output folder (over a file there), two cameras of one name shared a
+    picture (the second drawn over the first). Characters other than letters, digits, ``-`` and ``.`` become ``_``;
+    a name already ``taken`` gets ``_2``, ``_3`` ..."""
+    import re
+
+    stem = "ipm_" + (re.sub(r"[^A-Za-z0-9.-]", "_", str(name)).strip(".") or "camera")
+    key, k = stem, 2
+    while key in taken:
+        key, k = f"{stem}_{k}", k + 1
+    return key
 
 def camera_panels(camera: "CameraOutput", *, lidar: "BEVRaster | None" = None,
                   fused: "BEVRaster | None" = None, quality: "CameraQuality | None" = None,
@@ -36,7 +50,7 @@ def camera_panels(camera: "CameraOutput", *, lidar: "BEVRaster | None" = None,
 
     Returns
     -------
-    dict name -> (h, w, 3) uint8 RGB: ``ipm_<CAMERA>`` per camera, ``ipm_blend``,
+    dict name -> (h, w, 3) uint8 RGB: ``ipm_<CAMERA>`` per camera (:func:`panel_key`), ``ipm_blend``,
     ``tophat``, ``camera_bev``, ``lidar_bev``, ``fused_bev``, ``camera_quality`` (when given) and
     ``side_by_side`` (blend | camera | lidar | fused).
     """
@@ -48,7 +62,7 @@ def camera_panels(camera: "CameraOutput", *, lidar: "BEVRaster | None" = None,
     ipm = camera.ipm
     out: dict[str, np.ndarray] = {}
     for v in ipm.views:
-        out[f"ipm_{v.camera.name}"] = panel(to_rgb8(v.rgb, v.valid), v.camera.name)
+        out[panel_key(v.camera.name, set(out) | {"ipm_blend"})] = panel(to_rgb8(v.rgb, v.valid), v.camera.name)
     out["ipm_blend"] = panel(to_rgb8(ipm.rgb, ipm.valid), "blend")
     th = camera.segmentation.tophat
     scale = max(1e-6, 3.0 * camera.segmentation.threshold)
