@@ -166,3 +166,29 @@ def test_bev_cameras_of_one_name_keep_a_picture_each(camera_dataset, tmp_path):
     assert ipm == sorted(expected + ["camera_ipm_blend.png", "camera_ipm_blend_2.png"])
     pixels = {p.name: __import__("cv2").imread(str(out / p.name)).tobytes() for p in out.glob("camera_ipm_*.png")}
     assert len(set(pixels.values())) == len(pixels)  # a picture each, none a copy of another
+
+
+# --- retrievers: the counts that size an array at once are bounded ---------------------------------------
+@pytest.mark.parametrize("name, options, message", [
+    # 16 GB RSS over 68 s for one sample (720 headings correlated at once; the default 8 takes 0.35 GB)
+    ("correlation", {"rotation_chunk": 720}, "retriever[correlation].rotation_chunk: 720 is out of range "
+                                             "(allowed: in [1, 32])"),
+    # every sample an error row "MemoryError: Unable to allocate 6.87 GiB" / "103. GiB" (or that much RSS)
+    ("descriptors", {"rings": 100000}, "retriever[descriptors].rings: 100000 is out of range (allowed: in [1, 32])"),
+    ("descriptors", {"harmonics": 10 ** 6}, "retriever[descriptors].harmonics: 1000000 is out of range "
+                                            "(allowed: in [0, 16])"),
+])
+def test_retriever_batch_and_descriptor_sizes_are_bounded(name, options, message):
+    from bevclassic import registry
+
+    with pytest.raises(ConfigError) as e:
+        registry.create("retriever", name, options)
+    assert str(e.value) == message
+
+
+def test_retriever_sizes_at_their_bounds_are_taken():
+    from bevclassic import registry
+
+    assert registry.create("retriever", "correlation", {"rotation_chunk": 32}).config.rotation_chunk == 32
+    cfg = registry.create("retriever", "descriptors", {"rings": 32, "harmonics": 16}).config
+    assert (cfg.rings, cfg.harmonics) == (32, 16)

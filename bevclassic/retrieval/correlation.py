@@ -114,6 +114,9 @@ MAX_ROTATIONS = 720
 #: (edge_sigma_m=1e9 grew to 22 GB over 4 minutes; a search of 1e9 m failed every sample, MemoryError)
 MAX_SEARCH_M = 1000.0
 MAX_EDGE_SIGMA_M = 50.0
+#: most headings correlated at once: each keeps its templates' spectra and NCC planes (~22 MB a heading on a
+#: 500 m window at 2 m/px; a chunk of 720 took 16 GB over 68 s where the default 8 takes 0.35 GB)
+MAX_ROTATION_CHUNK = 32
 
 
 @register("retriever", "correlation")
@@ -147,7 +150,7 @@ class CorrelationRetriever:
         headings_per_candidate: int = 3
         heading_separation_deg: float = 30.0
         #: headings correlated per batch (bounds memory)
-        rotation_chunk: int = 8
+        rotation_chunk: int = option(8, ge=1, le=MAX_ROTATION_CHUNK)
 
         def __post_init__(self):
             check_options(self, "retriever[correlation]")  # the option() ranges also for Config(...) built directly

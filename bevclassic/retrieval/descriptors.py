@@ -39,6 +39,11 @@ from . import _common as C
 from . import _features as F
 from .correlation import build_candidates, default_channels
 
+#: most rings and circular harmonics: the index holds rings x (harmonics + 1) complex planes per channel and
+#: position, and the dense build twice that over the window (rings=100000 asked 6.9 GiB, harmonics=10^6 103 GiB);
+#: 32 rings of a 48 m disc at 2 m/px are already thinner than a pixel
+MAX_RINGS, MAX_HARMONICS = 32, 16
+
 __all__ = ["DescriptorRetriever", "DescriptorIndex", "ring_kernels"]
 
 
@@ -144,8 +149,8 @@ class DescriptorRetriever:
         mode: Literal["dense", "cells"] = "dense"
         resolution: float = option(2.0, gt=0.0)
         stride_m: float = option(4.0, gt=0.0)
-        rings: int = option(6, ge=1)
-        harmonics: int = option(3, ge=0)
+        rings: int = option(6, ge=1, le=MAX_RINGS)
+        harmonics: int = option(3, ge=0, le=MAX_HARMONICS)
         radius_m: float = option(48.0, gt=0.0)
         channels: dict[str, float] = field(default_factory=default_channels)
         edge_sigma_m: float = 1.0
