@@ -192,3 +192,46 @@ def test_retriever_sizes_at_their_bounds_are_taken():
     assert registry.create("retriever", "correlation", {"rotation_chunk": 32}).config.rotation_chunk == 32
     cfg = registry.create("retriever", "descriptors", {"rings": 32, "harmonics": 16}).config
     assert (cfg.rings, cfg.harmonics) == (32, 16)
+
+
+# --- learned: a file that is no torch checkpoint is said to be one, not torch.load's weights_only advice ----
+@pytest.mark.parametrize("content, said", [
+    (b'{"model": "m.pt"}\n', "is not a torch file: it begins b'{\"model\"', a JSON file"),
+    (b"\x89PNG\r\n\x1a\n" + bytes(40), "is not a torch file: it begins b'\\x89PNG\\r\\n\\x1a\\n', a PNG image"),
+    (b"", "is empty (0 bytes): not a torch file"),
+    ("cut", "is a torch (zip) file without its end: a truncated file (copy cut short?)"),
+])
+def test_learned_model_that_is_no_torch_file_is_named_as_such(tmp_path, content, said):
+    torch = pytest.importorskip("torch")
+    from bevclassic.learned.nets import load_model
+
+    path = tmp_path / "model.pt"
+    if content == "cut":
+        import io
+
+        buf = io.BytesIO()
+        torch.save({"format": "bevclassic-learned-retriever", "w": torch.zeros(20000)}, buf)
+        content = buf.getvalue()[:len(buf.getvalue()) // 2]
+    path.write_bytes(content)
+    with pytest.raises(InputError) as e:
+        load_model(path)
+    # was: "cannot read a torch file (UnpicklingError: Weights only load failed ... Re-running `torch.load` with
+    # `weights_only` set to `False` will likely succeed ...", ten lines; a cut file: "... internal miniz error ..."
+    assert e.value.key == "model" and e.value.file == str(path)
+    assert str(e.value) == f"{path}, key 'model': {said} (a model file is written by bevclassic train-retriever)"
+
+
+def test_learned_model_path_that_is_a_folder_is_not_called_missing(tmp_path):
+    pytest.importorskip("torch")
+    from bevclassic.learned.nets import load_model
+
+    with pytest.raises(InputError) as e:
+        load_model(tmp_path)
+    assert "is a folder, not a model file" in str(e.value)  # was "model file not found"
+
+
+def test_torch_load_error_keeps_its_first_line_only():
+    from bevclassic.learned.torchfile import load_error_text
+
+    exc = RuntimeError("Weights only load failed.\nRe-running `torch.load` with `weights_only` set to `False` ...")
+    assert load_error_text(exc) == "RuntimeError: Weights only load failed."

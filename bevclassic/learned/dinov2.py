@@ -164,10 +164,15 @@ def load_dinov2(path: str | Path) -> DinoV2:
     if not path.is_file():
         raise InputError("DINOv2 checkpoint not found (nothing is downloaded: pass the local "
                          "path of e.g. dinov2_vitb14_pretrain.pth)", file=path, key="backbone_weights")
+    from .torchfile import load_error_text, torch_file_problem
+
+    problem = torch_file_problem(path)
+    if problem:
+        raise InputError(problem, file=path, key="backbone_weights")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
-        raise InputError(f"cannot read a torch state dict ({type(exc).__name__}: {exc})",
+        raise InputError(f"cannot read a torch state dict ({load_error_text(exc)})",
                          file=path, key="backbone_weights") from None
     sd = _unwrap(obj)
     need = ("cls_token", "pos_embed", "patch_embed.proj.weight", "norm.weight", "blocks.0.mlp.fc1.weight")

@@ -382,15 +382,21 @@ def load_model(path, *, backbone_weights: str = "", device: str = "cpu") -> Cros
 
     from ..errors import InputError
 
+    from .torchfile import load_error_text, torch_file_problem
+
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder, not a model file", file=path, key="model")
     if not path.is_file():
         raise InputError("model file not found (train one with: bevclassic train-retriever "
                          "DATASET --out MODEL)", file=path, key="model")
+    problem = torch_file_problem(path)
+    if problem:
+        raise InputError(f"{problem} (a model file is written by bevclassic train-retriever)", file=path, key="model")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not a model file"
-        raise InputError(f"cannot read a torch file ({type(exc).__name__}: {exc})", file=path,
-                         key="model") from None
+        raise InputError(f"cannot read a torch file ({load_error_text(exc)})", file=path, key="model") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != "bevclassic-learned-retriever":
         raise InputError("not a bevclassic learned-retriever model (no 'format' tag)", file=path,
                          key="model")
