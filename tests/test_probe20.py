@@ -235,3 +235,30 @@ def test_torch_load_error_keeps_its_first_line_only():
 
     exc = RuntimeError("Weights only load failed.\nRe-running `torch.load` with `weights_only` set to `False` ...")
     assert load_error_text(exc) == "RuntimeError: Weights only load failed."
+
+
+# --- train-retriever / learned: widths and thread counts are bounded before torch allocates ------------------
+@pytest.mark.parametrize("argv, message", [
+    # a RuntimeError traceback: "DefaultCPUAllocator: can't allocate memory: you tried to allocate 12000000000000 bytes"
+    (["--set", "model.dim=1000000"], "train-retriever.model.dim: 1000000 is out of range (allowed: in [1, 2048])"),
+    (["--backbone", "tiny", "--set", "model.tiny_channels=1000000"],
+     "train-retriever.model.tiny_channels: 1000000 is out of range (allowed: in [2, 2048])"),
+    (["--set", "model.heads=0"], "train-retriever.model.heads: 0 is out of range (allowed: in [1, 64])"),
+    # ran: one epoch of one sample took 76 s on 2 cores instead of 0.05 s
+    (["--threads", "10000"], "--threads must be in [0, 256] (0: torch's default), got 10000"),
+])
+def test_train_retriever_sizes_are_refused_before_any_work(tmp_path, capsys, argv, message):
+    pytest.importorskip("torch")
+    from bevclassic.cli import main
+
+    out = tmp_path / "m.pt"
+    assert main(["train-retriever", str(tmp_path / "no-dataset-read"), "--out", str(out), "--quiet", *argv]) == 2
+    assert message in capsys.readouterr().err and not out.exists()
+
+
+def test_learned_retriever_threads_are_bounded():
+    from bevclassic import registry
+
+    with pytest.raises(ConfigError) as e:
+        registry.create("retriever", "learned", {"model": "m.pt", "threads": 1000})
+    assert str(e.value) == "retriever[learned].threads: 1000 is out of range (allowed: in [0, 256])"

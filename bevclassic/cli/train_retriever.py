@@ -91,8 +91,10 @@ def run(args) -> int:
     # every option is checked before any dataset is read (--lr nan, --batch-size 0, --epochs 0 ...)
     try:
         config = _config(args)
-        if args.threads < 0:
-            raise ConfigError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
+        from ..learned.retriever import MAX_THREADS
+
+        if not 0 <= args.threads <= MAX_THREADS:
+            raise ConfigError(f"--threads must be in [0, {MAX_THREADS}] (0: torch's default), got {args.threads}")
     except ConfigError as e:
         print(f"bevclassic train-retriever: error: {e}", file=sys.stderr)
         return 2

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .._optional import require
+from ..config import option
 from ..grid import grid_shape
 
 torch = require("torch")
@@ -33,6 +34,11 @@ F = torch.nn.functional
 
 __all__ = ["ModelConfig", "Backbone", "TinyCNN", "PoolBackbone", "DinoV2Backbone", "build_backbone",
            "CrossAttentionRetriever", "retrieval_loss", "soft_target"]
+
+
+#: the widest token (``dim``) and tiny-CNN output (``tiny_channels``): the paper's tokens are 256 wide, DINOv2
+#: ViT-B's 768; dim=10^6 asked torch for 12 TB (a RuntimeError traceback), tiny_channels=10^6 for 18 TB
+MAX_WIDTH = 2048
 
 
 @dataclass(frozen=True)
@@ -61,10 +67,10 @@ class ModelConfig:
     train_backbone: bool = False
     resolution: float = 4.0
     query_size_m: float = 100.0
-    dim: int = 64
-    heads: int = 8
+    dim: int = option(64, ge=1, le=MAX_WIDTH)
+    heads: int = option(8, ge=1, le=64)
     cells: int | tuple[int, int] = 10
-    tiny_channels: int = 64
+    tiny_channels: int = option(64, ge=2, le=MAX_WIDTH)
     seed: int = 0
 
     def __post_init__(self):

@@ -12,11 +12,16 @@ from typing import Any
 import numpy as np
 
 from .._optional import require
+from ..config import option
 from ..errors import ConfigError, InputError
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Candidate, Retrieval
+
+#: most torch CPU threads (here and ``train-retriever --threads``): 10000 threads on 2 cores took one epoch
+#: 76 s where 1 thread takes 0.05 s
+MAX_THREADS = 256
 
 __all__ = ["LearnedRetriever", "LearnedIndex", "margin_of"]
 
@@ -70,7 +75,7 @@ class LearnedRetriever:
         backbone_weights: str = ""
         device: str = "cpu"
         candidates: int = 10
-        threads: int = 0
+        threads: int = option(0, ge=0, le=MAX_THREADS)
 
     def __init__(self, config: "LearnedRetriever.Config"):
         self.config = config
