@@ -826,10 +826,14 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
                 if s.history:
-                    for j, (hq, _) in enumerate(ds.load_history(s)):
+                    for j, (hq, rel) in enumerate(ds.load_history(s)):
                         if hq.shape != q.shape:
                             raise DatasetError(f"history raster shape {hq.shape} != query shape {q.shape}",
                                                file=samples_path, line=s.line, key=f"history[{j}].query")
+                        far = _history_out_of_reach(q, hq, rel)
+                        if far:
+                            warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
+                                                             key=f"history[{j}].rel_pose")))
             if deep and s.sensors:
                 for key, rel in _sensor_files(s.sensors):
                     if not ds.resolve(rel, key=key, line=s.line).is_file():
@@ -852,6 +856,19 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)},
                "warnings": warnings}
     return ds, errors, summary
+
+
+def _history_out_of_reach(query: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> str | None:
+    """Why a history frame cannot overlap the current query (None when it can). A rel_pose written as the
+    earlier frame's world pose (hundreds of metres) puts the frame off the query: fused, it adds nothing,
+    while the run still counts it among the frames used."""
+    reach = sum(0.5 * b.resolution * math.hypot(*b.shape) for b in (query, earlier))
+    d = math.hypot(rel_pose.x, rel_pose.y)
+    if d <= reach:
+        return None
+    return (f"puts this earlier frame {d:.4g} m from the current one, farther than the two rasters reach "
+            f"({reach:.0f} m): fused, it adds nothing. rel_pose is the earlier ego pose in the current ego frame "
+            f"(odometry, a few metres a frame), not a world pose")
 
 
 def _yaws(s: "Sample") -> list[tuple[str, float]]:

@@ -262,3 +262,25 @@ def test_learned_retriever_threads_are_bounded():
     with pytest.raises(ConfigError) as e:
         registry.create("retriever", "learned", {"model": "m.pt", "threads": 1000})
     assert str(e.value) == "retriever[learned].threads: 1000 is out of range (allowed: in [0, 256])"
+
+
+# --- validate: a history frame placed off the query (a world pose for rel_pose) is said ----------------------
+def test_validate_warns_of_history_frames_that_cannot_overlap_the_query(tmp_path):
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=43, samples=2, frames=3, town_size_m=600.0, query_m=60.0)
+    lines = [json.loads(t) for t in (d / "samples.jsonl").read_text().splitlines()]
+    _, errors, summary = validate_dataset(d)
+    assert not errors and summary["warnings"] == []  # odometry a few metres apart: nothing to say
+    rec = lines[1]
+    # the earlier frame's world pose written where its pose relative to now goes
+    rec["history"][0]["rel_pose"] = {"x": rec["pose"]["x"] - 5.0, "y": rec["pose"]["y"], "yaw": rec["pose"]["yaw"]}
+    (d / "samples.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    _, errors, summary = validate_dataset(d)
+    # was: "valid", no word, while eval --set frames=3 fused a frame that added nothing and counted it as used
+    assert not errors and len(summary["warnings"]) == 1
+    w = summary["warnings"][0]
+    assert w.startswith(f"{d / 'samples.jsonl'}:2, key 'history[0].rel_pose': puts this earlier frame ")
+    assert "farther than the two rasters reach (85 m)" in w and "not a world pose" in w
