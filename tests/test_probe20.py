@@ -245,7 +245,7 @@ def test_torch_load_error_keeps_its_first_line_only():
      "train-retriever.model.tiny_channels: 1000000 is out of range (allowed: in [2, 2048])"),
     (["--set", "model.heads=0"], "train-retriever.model.heads: 0 is out of range (allowed: in [1, 64])"),
     # ran: one epoch of one sample took 76 s on 2 cores instead of 0.05 s
-    (["--threads", "10000"], "--threads must be in [0, 256] (0: torch's default), got 10000"),
+    (["--threads", "10000"], "--threads must be at most 256 (0: torch's default), got 10000"),
 ])
 def test_train_retriever_sizes_are_refused_before_any_work(tmp_path, capsys, argv, message):
     pytest.importorskip("torch")

@@ -93,8 +93,10 @@ def run(args) -> int:
         config = _config(args)
         from ..learned.retriever import MAX_THREADS
 
-        if not 0 <= args.threads <= MAX_THREADS:
-            raise ConfigError(f"--threads must be in [0, {MAX_THREADS}] (0: torch's default), got {args.threads}")
+        if args.threads < 0:
+            raise ConfigError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
+        if args.threads > MAX_THREADS:
+            raise ConfigError(f"--threads must be at most {MAX_THREADS} (0: torch's default), got {args.threads}")
     except ConfigError as e:
         print(f"bevclassic train-retriever: error: {e}", file=sys.stderr)
         return 2
