@@ -284,3 +284,37 @@ def test_validate_warns_of_history_frames_that_cannot_overlap_the_query(tmp_path
     w = summary["warnings"][0]
     assert w.startswith(f"{d / 'samples.jsonl'}:2, key 'history[0].rel_pose': puts this earlier frame ")
     assert "farther than the two rasters reach (85 m)" in w and "not a world pose" in w
+
+
+# --- synth --level: kernel radii and shape counts are bounded ---------------------------------------------------
+@pytest.mark.parametrize("field, value, message", [
+    # a cv2.error traceback asking 34 GB for one kernel
+    ("morph_px", 100000, "morph_px must be at most 100 px (at 0.5 m/px), got 100000"),
+    ("smear_px", 100000, "smear_px must be at most 100 px (at 0.5 m/px), got 100000"),
+    # each ran past a minute for one sample (a Poisson mean of 1e9 shapes drawn one by one)
+    ("spurious_blobs", 1e9, "spurious_blobs must be at most 1000 (a mean count per query), got 1000000000.0"),
+    ("false_dashes", 1e9, "false_dashes must be at most 1000 (a mean count per query), got 1000000000.0"),
+    ("erase_blobs", 1e9, "erase_blobs must be at most 1000 (a mean count per query), got 1000000000.0"),
+    ("occlusion_blobs", 1e8, "occlusion_blobs must be at most 1000 (a mean count per query), got 100000000.0"),
+    ("occlusion_sectors", [10 ** 6, 10 ** 6], "occlusion_sectors must be at most 1000 a query, got (1000000, 1000000)"),
+])
+def test_synth_level_file_sizes_are_refused_up_front(tmp_path, capsys, field, value, message):
+    from bevclassic.cli import main
+
+    level = tmp_path / "lv.json"
+    level.write_text(json.dumps({"base": "noisy", field: value}))
+    out = tmp_path / "d"
+    with pytest.raises(SystemExit) as e:
+        main(["synth", "--out", str(out), "--samples", "1", "--level", str(level), "-q"])
+    assert e.value.code == 2
+    assert f"{level}: {message}" in capsys.readouterr().err and not out.exists()
+
+
+def test_synth_level_at_its_bounds_in_rain_is_drawn():
+    from bevclassic.synth.corrupt import MAX_SHAPES, NOISY, CorruptionLevel, for_context
+    from dataclasses import replace
+
+    lv = replace(NOISY, name="most", spurious_blobs=MAX_SHAPES)
+    assert isinstance(lv, CorruptionLevel)
+    # rain draws half as many spurious blobs again: capped at the bound, not a ValueError mid-dataset
+    assert for_context(lv, rain=True).spurious_blobs == MAX_SHAPES

@@ -73,6 +73,11 @@ __all__ = ["CorruptionLevel", "LEVELS", "corrupt", "for_context", "AREA_CLASSES"
 
 AREA_CLASSES = ("drivable_area", "walkway", "carpark_area")
 
+#: the largest morphology / smear radius of a level, pixels at 0.5 m/px (the query is 200 px across)
+MAX_KERNEL_PX = 100
+#: the largest mean count of shapes (blobs, dashes, occluding sectors) drawn into one query
+MAX_SHAPES = 1000.0
+
 
 @dataclass(frozen=True)
 class CorruptionLevel:
@@ -126,6 +131,15 @@ class CorruptionLevel:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be a whole number >= 0, got {v!r}")
+        # a kernel of that radius, and that many shapes drawn per query: morph_px=100000 was a cv2.error
+        # traceback asking 34 GB, a mean of 1e9 blobs / dashes / sectors ran past any patience
+        for name in ("morph_px", "smear_px"):
+            if getattr(self, name) > MAX_KERNEL_PX:
+                raise ValueError(f"{name} must be at most {MAX_KERNEL_PX} px (at 0.5 m/px), got {getattr(self, name)!r}")
+        for name in ("spurious_blobs", "false_dashes", "erase_blobs", "occlusion_blobs"):
+            if getattr(self, name) > MAX_SHAPES:
+                raise ValueError(f"{name} must be at most {MAX_SHAPES:g} (a mean count per query), "
+                                 f"got {getattr(self, name)!r}")
         for name in ("spurious_radius_m", "occlusion_sectors", "occlusion_sector_deg", "occlusion_start_m",
                      "occlusion_blob_m"):
             v = getattr(self, name)
@@ -135,6 +149,8 @@ class CorruptionLevel:
                     or not 0 <= v[0] <= v[1]):
                 raise ValueError(f"{name} must be [low, high] with 0 <= low <= high"
                                  f"{' (whole numbers)' if kind is int else ''}, got {v!r}")
+        if self.occlusion_sectors[1] > MAX_SHAPES:
+            raise ValueError(f"occlusion_sectors must be at most {MAX_SHAPES:g} a query, got {self.occlusion_sectors!r}")
         if not isinstance(self.ego_footprint, bool):
             raise ValueError(f"ego_footprint must be true or false, got {self.ego_footprint!r}")
 
@@ -180,7 +196,7 @@ def for_context(level, *, night: bool = False, rain: bool = False) -> Corruption
         lv = replace(lv, name=lv.name + "+night", marking_range_m=lv.marking_range_m * 0.75,
                      marking_drop=min(1.0, lv.marking_drop + 0.10))
     if rain:
-        lv = replace(lv, name=lv.name + "+rain", spurious_blobs=lv.spurious_blobs * 1.5,
+        lv = replace(lv, name=lv.name + "+rain", spurious_blobs=min(lv.spurious_blobs * 1.5, MAX_SHAPES),
                      jitter_px=lv.jitter_px * 1.2, range_m=lv.range_m * 0.9)
     return lv
 
