@@ -148,13 +148,34 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     return label, cfg.to_mapping()
 
 
-def write_mirror(folder: str | Path) -> list[Path]:
-    """Write every preset as ``folder/<name>.json`` (the user-facing mirror)."""
+def write_mirror(folder: str | Path, *, overwrite: bool = False) -> list[Path]:
+    """Write every preset as ``folder/<name>.json`` (the user-facing mirror).
+
+    A file there that holds something else (a preset the user edited, as the mirror invites, or a file of
+    theirs of that name) is replaced only with ``overwrite``: without it, nothing is written and
+    :class:`~bevclassic.errors.ConfigError` names the files. A file that already holds the preset is left."""
     folder = Path(folder)
+    texts = {folder / f"{name}.json": json.dumps(cfg, indent=2) + "\n" for name, cfg in PRESETS.items()}
+    if not overwrite:
+        kept = []
+        for p, text in texts.items():
+            if p.is_file():
+                try:
+                    same = p.read_text(encoding="utf-8") == text
+                except (OSError, UnicodeDecodeError):
+                    same = False
+                if not same:
+                    kept.append(p.name)
+            elif p.exists() or p.is_symlink():
+                kept.append(p.name)
+        if kept:
+            many = len(kept) > 1
+            raise ConfigError(f"{folder}: {', '.join(kept)} already there and not the preset{'s' if many else ''} "
+                              f"(edited, or someone's file): nothing written; --overwrite (overwrite=True) replaces "
+                              f"{'them' if many else 'it'}")
     folder.mkdir(parents=True, exist_ok=True)
     out = []
-    for name, cfg in PRESETS.items():
-        p = folder / f"{name}.json"
-        p.write_text(json.dumps(cfg, indent=2) + "\n", encoding="utf-8")
+    for p, text in texts.items():
+        p.write_text(text, encoding="utf-8")
         out.append(p)
     return out

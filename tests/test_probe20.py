@@ -318,3 +318,25 @@ def test_synth_level_at_its_bounds_in_rain_is_drawn():
     assert isinstance(lv, CorruptionLevel)
     # rain draws half as many spurious blobs again: capped at the bound, not a ValueError mid-dataset
     assert for_context(lv, rain=True).spurious_blobs == MAX_SHAPES
+
+
+# --- presets --write: an edited preset (or someone's file of that name) is not written over -------------------
+def test_presets_write_keeps_a_file_that_is_not_the_preset(tmp_path, capsys):
+    from bevclassic.cli import main
+    from bevclassic.presets import PRESETS
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    tuned = '{"note": "my tuned fast preset"}\n'
+    (folder / "fast.json").write_text(tuned)
+    # was: rc 0 and fast.json replaced without a word (the mirror is there for users to edit)
+    assert main(["presets", "--write", str(folder)]) == 1
+    err = capsys.readouterr().err
+    assert "fast.json already there and not the preset" in err and "--overwrite" in err
+    assert (folder / "fast.json").read_text() == tuned and sorted(p.name for p in folder.iterdir()) == ["fast.json"]
+    assert main(["presets", "--write", str(folder), "--overwrite"]) == 0
+    assert {p.stem for p in folder.iterdir()} == set(PRESETS)
+    assert json.loads((folder / "fast.json").read_text()) == PRESETS["fast"]
+    # a mirror that already holds the presets is rewritten as before, without --overwrite
+    assert main(["presets", "--write", str(folder)]) == 0
+    assert main(["presets", "--overwrite"]) == 2

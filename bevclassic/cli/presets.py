@@ -2,19 +2,31 @@
 from __future__ import annotations
 
 import json
+import sys
 
 
 def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print every preset's full config as JSON")
     p.add_argument("--show", metavar="NAME", help="print one preset's resolved config")
-    p.add_argument("--write", metavar="DIR", help="write every preset as DIR/<name>.json (the eval/presets mirror)")
+    p.add_argument("--write", metavar="DIR", help="write every preset as DIR/<name>.json (the eval/presets mirror); "
+                                                  "a file there that holds something else is kept unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="with --write: replace such files (an edited preset)")
 
 
 def run(args) -> int:
+    from ..errors import ConfigError
     from ..presets import DEFAULT_PRESET, DESCRIPTIONS, PRESETS, resolve, write_mirror
 
+    if args.overwrite and not args.write:
+        print("bevclassic presets: error: --overwrite applies to --write", file=sys.stderr)
+        return 2
     if args.write:
-        for p in write_mirror(args.write):
+        try:
+            written = write_mirror(args.write, overwrite=args.overwrite)
+        except ConfigError as e:
+            print(f"bevclassic presets: error: {e}", file=sys.stderr)
+            return 1
+        for p in written:
             print(p)
         return 0
     if args.show:
