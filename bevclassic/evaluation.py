@@ -494,6 +494,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
             tmp.unlink()
         from . import __version__
 
+        # a folder holding predictions and no config.json: its lines are taken as this run's (the documented way
+        # to score another tool's predictions), so which of them this run did not write is said below
+        foreign = not (out / CONFIG_FILE).exists()
         for text in _check_config(out, {"preset": label, "localizer": cfg,
                                         "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
                                         "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}):
@@ -511,6 +514,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                 first = gone[0]
                 tell(f"{len(gone)} line(s) of {PREDICTIONS_FILE} name samples the dataset no longer holds (first: "
                      f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
+            if foreign:
+                taken = sum(1 for k, p in earlier.items() if k in wanted and DIGEST_KEY not in p.extra)
+                if taken:
+                    tell(f"{taken} line(s) of {PREDICTIONS_FILE} were there before this run (the folder had no "
+                         f"{CONFIG_FILE}): scored as they are, as if localized by preset {label!r} (the report and "
+                         f"{CONFIG_FILE} name this run's config, not what wrote them)")
             retry = {k for k, p in earlier.items() if k in wanted and is_error(p)}
             if retry:
                 tell(f"re-trying {len(retry)} sample(s) whose earlier run ended in an error")

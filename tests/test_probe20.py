@@ -340,3 +340,30 @@ def test_presets_write_keeps_a_file_that_is_not_the_preset(tmp_path, capsys):
     # a mirror that already holds the presets is rewritten as before, without --overwrite
     assert main(["presets", "--write", str(folder)]) == 0
     assert main(["presets", "--overwrite"]) == 2
+
+
+# --- eval: another tool's predictions taken into a run folder are said to be so ---------------------------------
+def test_eval_says_which_predictions_it_took_from_the_folder(tmp_path):
+    import bevclassic as bc
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=44, samples=3, town_size_m=600.0)
+    samples = [json.loads(t) for t in (d / "samples.jsonl").read_text().splitlines()]
+    out = tmp_path / "r"
+    out.mkdir()
+    # another tool's lines (the format's keys only) for two of the three samples
+    theirs = [{"id": s["id"], "cell": [0, 0], "pose": s["pose"], "ok": True, "time_s": 0.01} for s in samples[:2]]
+    (out / "predictions.jsonl").write_text("".join(json.dumps(t) + "\n" for t in theirs))
+    notes: list[str] = []
+    run = bc.evaluate(d, out, bc.preset("fast"), plots=False, on_note=notes.append)
+    # was: "preset fast: 1 localized now, 2 resumed" and a report of preset fast, no word of whose lines they were
+    assert (run.new, run.skipped) == (1, 2)
+    said = [n for n in notes if "were there before this run" in n]
+    assert said == ["2 line(s) of predictions.jsonl were there before this run (the folder had no config.json): "
+                    "scored as they are, as if localized by preset 'fast' (the report and config.json name this "
+                    "run's config, not what wrote them)"]
+    assert run.metrics["splits"]["overall"]["recall_m"]["1"] >= 2 / 3  # their exact poses are scored
+    notes.clear()
+    bc.evaluate(d, out, bc.preset("fast"), plots=False, on_note=notes.append)  # a resume of its own run: nothing
+    assert not [n for n in notes if "were there before" in n]
