@@ -749,17 +749,27 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
                 raise
 
 
+def _seconds(v) -> float | None:
+    """``v`` as a finite number of seconds, else None (a key of a line this run may not have written)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return None
+    return float(v)
+
+
 def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:
     ps = [preds[i] for i in ids if i in preds]
     if not ps:
         return {}
     wall = np.array([p.time_s for p in ps])
-    cpu = np.array([p.extra.get("cpu_s", np.nan) or np.nan for p in ps], float)
+    # cpu_s and stage_s are bevclassic's keys, which another tool's line (or a hand-edited one) may hold as
+    # anything: "cpu_s": "x" or "stage_s": [1, 2] was a traceback after every sample had been localized
+    cpu = np.array([_seconds(p.extra.get("cpu_s")) or np.nan for p in ps], float)
     stages: dict[str, list[float]] = {}
     for p in ps:
-        for k, v in (p.extra.get("stage_s") or {}).items():
-            if v is not None:
-                stages.setdefault(k, []).append(v)
+        by_stage = p.extra.get("stage_s")
+        for k, v in (by_stage.items() if isinstance(by_stage, Mapping) else ()):
+            if _seconds(v) is not None:
+                stages.setdefault(str(k), []).append(_seconds(v))
     return {"mean_time_s": float(wall.mean()), "median_time_s": float(np.median(wall)),
             "mean_cpu_ms": float(np.nanmean(cpu) * 1000) if np.isfinite(cpu).any() else None,
             "stage_mean_ms": {k: float(np.mean(v) * 1000) for k, v in stages.items()}}

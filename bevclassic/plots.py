@@ -127,9 +127,26 @@ def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> P
     return _save(fig, path)
 
 
+def _score_grid(cells) -> np.ndarray | None:
+    """A line's ``cell_scores`` as a (rows, cols) float array (NaN where null), or None when it is not a
+    rectangle of numbers: another tool's line may use the key otherwise (a flat list, a string), which was a
+    traceback after the run had been scored."""
+    if not isinstance(cells, list) or not cells or not all(isinstance(r, list) and r for r in cells):
+        return None
+    if len({len(r) for r in cells}) != 1:
+        return None
+    if not all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for r in cells for v in r):
+        return None
+    grid = np.array([[np.nan if v is None else float(v) for v in r] for r in cells], float)
+    grid[~np.isfinite(grid)] = np.nan
+    return grid
+
+
 def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,
                    count: int = 4) -> Path | None:
-    have = [s for s in scores if s.id in preds and preds[s.id].extra.get("cell_scores")]
+    grids = {s.id: g for s in scores if s.id in preds
+             and (g := _score_grid(preds[s.id].extra.get("cell_scores"))) is not None}
+    have = [s for s in scores if s.id in grids]
     # show misses beside hits: a page of successes teaches nothing about failure modes
     misses = [s for s in have if not s.top1][:count // 2]
     chosen = sorted([s for s in have if s.top1][:count - len(misses)] + misses, key=have.index)
@@ -138,10 +155,7 @@ def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 3.4), squeeze=False)
     for ax, s in zip(axes[0], chosen):
-        grid = np.array([[np.nan if v is None else v for v in row] for row in preds[s.id].extra["cell_scores"]],
-                        float)
-        grid[~np.isfinite(grid)] = np.nan
-        im = ax.imshow(grid, cmap="viridis")
+        im = ax.imshow(grids[s.id], cmap="viridis")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
         if s.true_cell is not None:
             ax.add_patch(plt.Rectangle((s.true_cell[1] - 0.5, s.true_cell[0] - 0.5), 1, 1, fill=False,

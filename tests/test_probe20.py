@@ -367,3 +367,55 @@ def test_eval_says_which_predictions_it_took_from_the_folder(tmp_path):
     notes.clear()
     bc.evaluate(d, out, bc.preset("fast"), plots=False, on_note=notes.append)  # a resume of its own run: nothing
     assert not [n for n in notes if "were there before" in n]
+
+
+# --- eval: bevclassic's own keys in a line it did not write (another tool's, a hand edit) are not a traceback ----
+@pytest.fixture(scope="module")
+def two_samples(tmp_path_factory):
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path_factory.mktemp("two") / "d"
+    write_dataset(d, seed=45, samples=2, town_size_m=600.0)
+    return d
+
+
+@pytest.mark.parametrize("extra", [
+    {"stage_s": [1, 2]},               # AttributeError: 'list' object has no attribute 'items'
+    {"stage_s": {"align": "x"}},       # TypeError: the resolved dtypes are not compatible with add.reduce
+    {"cpu_s": "x"},                    # ValueError: could not convert string to float: 'x'
+    {"cell_scores": [1, 2, 3]},        # TypeError: 'int' object is not iterable (in the heat-map plot)
+    {"cell_scores": "abc"},            # ValueError: could not convert string to float: 'a'
+    {"cell_scores": [[1, 2], [3]]},    # ValueError: ... inhomogeneous shape
+])
+def test_eval_scores_lines_whose_extension_keys_are_not_its_own(two_samples, tmp_path, extra):
+    import bevclassic as bc
+
+    samples = [json.loads(t) for t in (two_samples / "samples.jsonl").read_text().splitlines()]
+    out = tmp_path / "r"
+    out.mkdir()
+    lines = [dict({"id": s["id"], "cell": [0, 0], "pose": s["pose"], "ok": True, "time_s": 0.5, "p_2m": 0.9},
+                  **extra) for s in samples]
+    (out / "predictions.jsonl").write_text("".join(json.dumps(t) + "\n" for t in lines))
+    run = bc.evaluate(two_samples, out, bc.preset("fast"), plots=True)
+    assert run.new == 0 and run.metrics["splits"]["overall"]["recall_m"]["1"] == 1.0
+    assert run.metrics["timing"]["mean_time_s"] == pytest.approx(0.5)
+    assert run.metrics["timing"]["mean_cpu_ms"] is None and run.metrics["timing"]["stage_mean_ms"] == {}
+    assert (out / "report.md").is_file() and (out / "error_cdf.png").is_file()
+    assert not (out / "score_heatmaps.png").exists()  # no usable score grid: no heat map
+
+
+def test_eval_heat_map_reads_a_rectangle_of_scores_with_nulls(two_samples, tmp_path):
+    import bevclassic as bc
+
+    samples = [json.loads(t) for t in (two_samples / "samples.jsonl").read_text().splitlines()]
+    out = tmp_path / "r"
+    out.mkdir()
+    grid = [[0.5] * 10 for _ in range(10)]
+    grid[3][4] = None
+    lines = [{"id": s["id"], "cell": [0, 0], "pose": s["pose"], "ok": True, "time_s": 0.5, "cell_scores": grid,
+              "cpu_s": 0.25, "stage_s": {"align": 0.125, "retrieve": None}} for s in samples]
+    (out / "predictions.jsonl").write_text("".join(json.dumps(t) + "\n" for t in lines))
+    run = bc.evaluate(two_samples, out, bc.preset("fast"), plots=True)
+    assert (out / "score_heatmaps.png").is_file()
+    assert run.metrics["timing"]["mean_cpu_ms"] == pytest.approx(250.0)
+    assert run.metrics["timing"]["stage_mean_ms"] == {"align": pytest.approx(125.0)}
