@@ -817,6 +817,11 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                     f"the true position ({s.pose.x:g}, {s.pose.y:g}) lies outside the sample's {what} "
                     f"{list(grid.window)}: the localizer searches only there, so this sample scores a miss",
                     file=samples_path, line=s.line, key="pose")))
+            for j, rec in enumerate((s.sensors or {}).get("lidar_history") or []):
+                far = _sweep_out_of_reach(rec)
+                if far:
+                    warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
+                                                     key=f"sensors.lidar_history[{j}].rel_pose")))
             for key, yaw in _yaws(s):
                 if abs(yaw) > 2 * math.pi + 1e-9:  # legal, but a heading in degrees (90) reads as 14 turns + 1.7 rad
                     warnings.append(str(DatasetError(
@@ -869,6 +874,28 @@ def _history_out_of_reach(query: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D
     return (f"puts this earlier frame {d:.4g} m from the current one, farther than the two rasters reach "
             f"({reach:.0f} m): fused, it adds nothing. rel_pose is the earlier ego pose in the current ego frame "
             f"(odometry, a few metres a frame), not a world pose")
+
+
+#: farther than this from the current ego frame, an earlier sweep's points fall off a lidar BEV of the usual size
+#: (100 m across by default; a spinning lidar's returns reach about 100 m): its rel_pose is rather a world pose
+SWEEP_REACH_M = 250.0
+
+
+def _sweep_out_of_reach(rec) -> str | None:
+    """Why a ``sensors.lidar_history`` entry's rel_pose puts its sweep off any lidar BEV (None when it does not,
+    or when it has no usable rel_pose: the reader names that)."""
+    rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
+    if not isinstance(rel, Mapping):
+        return None
+    x, y = rel.get("x"), rel.get("y")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (x, y)):
+        return None
+    d = math.hypot(x, y)
+    if d <= SWEEP_REACH_M:
+        return None
+    return (f"puts this earlier sweep {d:.4g} m from the current ego frame (over {SWEEP_REACH_M:g} m; odometry "
+            f"between sweeps is metres): accumulated, its points fall off a lidar BEV of the usual size. rel_pose is "
+            f"the earlier ego pose in the current ego frame, not a world pose")
 
 
 def _yaws(s: "Sample") -> list[tuple[str, float]]:

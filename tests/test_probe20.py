@@ -419,3 +419,25 @@ def test_eval_heat_map_reads_a_rectangle_of_scores_with_nulls(two_samples, tmp_p
     assert (out / "score_heatmaps.png").is_file()
     assert run.metrics["timing"]["mean_cpu_ms"] == pytest.approx(250.0)
     assert run.metrics["timing"]["stage_mean_ms"] == {"align": pytest.approx(125.0)}
+
+
+def test_validate_warns_of_lidar_sweeps_placed_by_a_world_pose(camera_dataset, tmp_path):
+    import shutil
+
+    from bevclassic.dataset import validate_dataset
+
+    d = tmp_path / "d"
+    shutil.copytree(camera_dataset, d)
+    rec = json.loads((d / "samples.jsonl").read_text().splitlines()[0])
+    lidar = rec["sensors"]["lidar"]
+    rec["sensors"]["lidar_history"] = [
+        {"lidar": lidar, "rel_pose": {"x": rec["pose"]["x"], "y": rec["pose"]["y"], "yaw": 0.0}},  # a world pose
+        {"lidar": lidar, "rel_pose": {"x": -1.0, "y": 0.0, "yaw": 0.0}},                          # odometry
+        {"lidar": lidar}]                                                                           # placed by ICP
+    (d / "samples.jsonl").write_text(json.dumps(rec) + "\n")
+    _, errors, summary = validate_dataset(d, deep=False)
+    # was: valid, no word; the lidar segmenter accumulated a sweep whose points all fell off its BEV
+    assert not errors and len(summary["warnings"]) == 1
+    w = summary["warnings"][0]
+    assert w.startswith(f"{d / 'samples.jsonl'}:1, key 'sensors.lidar_history[0].rel_pose': puts this earlier sweep ")
+    assert "(over 250 m; odometry between sweeps is metres)" in w and "not a world pose" in w
