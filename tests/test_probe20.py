@@ -441,3 +441,31 @@ def test_validate_warns_of_lidar_sweeps_placed_by_a_world_pose(camera_dataset, t
     w = summary["warnings"][0]
     assert w.startswith(f"{d / 'samples.jsonl'}:1, key 'sensors.lidar_history[0].rel_pose': puts this earlier sweep ")
     assert "(over 250 m; odometry between sweeps is metres)" in w and "not a world pose" in w
+
+
+# --- validate: a camera frame of another convention (upside down, looking at the sky) is said ------------------
+def test_validate_warns_of_cameras_of_another_axes_convention(camera_dataset, tmp_path):
+    import shutil
+
+    from bevclassic.dataset import validate_dataset
+
+    d = tmp_path / "d"
+    shutil.copytree(camera_dataset, d)
+    rec = json.loads((d / "samples.jsonl").read_text().splitlines()[0])
+    cams = rec["sensors"]["cameras"]
+    _, errors, summary = validate_dataset(d)
+    assert not errors and summary["warnings"] == []  # the simulated rig: OpenCV axes, nothing to say
+    # camera 0 in OpenGL axes (y up, looking along -z): y and z flipped; camera 1 in CARLA axes (z up)
+    t0 = np.array(cams[0]["T_ego_cam"])
+    t0[:3, 1:3] *= -1
+    cams[0]["T_ego_cam"] = t0.tolist()
+    cams[1]["T_ego_cam"] = [[0, 1, 0, 1.5], [-1, 0, 0, 0], [0, 0, 1, 1.6], [0, 0, 0, 1]]
+    (d / "samples.jsonl").write_text(json.dumps(rec) + "\n")
+    _, errors, summary = validate_dataset(d)
+    # was: valid without a word; the IPM projected the sky onto the ground behind the car
+    assert not errors and len(summary["warnings"]) == 2
+    w0, w1 = summary["warnings"]
+    assert w0.startswith(f"{d / 'samples.jsonl'}:1, key 'sensors.cameras[0].T_ego_cam': camera {cams[0]['name']}: "
+                         f"the image's downward axis (camera +y) points up in the ego frame")
+    assert "OpenGL / Blender" in w0
+    assert "key 'sensors.cameras[1].T_ego_cam'" in w1 and "points 90 deg above the horizon: it sees no ground" in w1

@@ -20,7 +20,7 @@ import numpy as np
 from .._io import load_json
 from ..errors import InputError
 
-__all__ = ["Camera", "read_image", "cameras_from_sensors", "nuscenes_rig", "NUSCENES_CAMERAS"]
+__all__ = ["Camera", "read_image", "cameras_from_sensors", "nuscenes_rig", "NUSCENES_CAMERAS", "mounting_problem"]
 
 #: nuScenes surround cameras, in a clockwise order starting at the front.
 NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
@@ -274,6 +274,23 @@ def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None
     if img is None:
         raise InputError(f"cannot decode image {path}", **where)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def mounting_problem(T_ego_cam: np.ndarray) -> str | None:
+    """What a camera's mounting says of its axes convention, or None. ``T_ego_cam`` takes OpenCV camera axes (x
+    right, y down, z forward) into the ego frame (z up); a camera frame of another convention is still a rigid
+    transform, so nothing refuses it, while the IPM then projects the wrong rays: the sky onto the ground."""
+    T = np.asarray(T_ego_cam, float)
+    down_z, axis_z = float(T[2, 1]), float(T[2, 2])
+    if down_z > 0.5:
+        return (f"the image's downward axis (camera +y) points up in the ego frame (z component {down_z:+.2f}): an "
+                f"upside-down camera, or a frame of another convention (OpenGL / Blender: y up, looking along -z)? "
+                f"T_ego_cam maps OpenCV camera axes (x right, y down, z forward) into the ego frame")
+    if axis_z > 0.9:
+        return (f"the optical axis (camera +z) points {math.degrees(math.asin(min(axis_z, 1.0))):.0f} deg above the "
+                f"horizon: it sees no ground. A frame of another convention (CARLA / ROS: x forward, z up)? "
+                f"T_ego_cam maps OpenCV camera axes (x right, y down, z forward) into the ego frame")
+    return None
 
 
 def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
