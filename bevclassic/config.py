@@ -156,6 +156,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
+        if value is None:  # `--set aligner=null`: "StageConfig.__init__() missing 1 required positional argument"
+            raise ConfigError(f"{where}: expected a mapping of options, got None")
         return from_mapping(tp, value, where=where)
     if origin in (tuple, list):
         if isinstance(value, str):

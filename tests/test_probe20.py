@@ -469,3 +469,20 @@ def test_validate_warns_of_cameras_of_another_axes_convention(camera_dataset, tm
                          f"the image's downward axis (camera +y) points up in the ego frame")
     assert "OpenGL / Blender" in w0
     assert "key 'sensors.cameras[1].T_ego_cam'" in w1 and "points 90 deg above the horizon: it sees no ground" in w1
+
+
+@pytest.mark.parametrize("overrides, message", [
+    # "localizer.aligner: StageConfig.__init__() missing 1 required positional argument: 'name'"
+    (["aligner=null"], "localizer.aligner: expected a mapping of options, got None"),
+    # ran with the night tables replaced by ContextEvidence()'s defaults: the day's tables, no word
+    (["segmenter.name=fusion", "segmenter.options.night=null"],
+     "segmenter[fusion].night: expected a mapping of options, got None"),
+])
+def test_null_for_a_group_of_options_is_refused(overrides, message):
+    from bevclassic.config import apply_overrides, parse_overrides
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import preset
+
+    with pytest.raises(ConfigError) as e:
+        Localizer(apply_overrides(preset("fast"), parse_overrides(overrides)))
+    assert str(e.value) == message
