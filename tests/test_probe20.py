@@ -486,3 +486,13 @@ def test_null_for_a_group_of_options_is_refused(overrides, message):
     with pytest.raises(ConfigError) as e:
         Localizer(apply_overrides(preset("fast"), parse_overrides(overrides)))
     assert str(e.value) == message
+
+
+def test_index_names_a_retriever_without_map_index_as_the_config_does(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    assert main(["index", str(tmp_path), "--set", "retriever.name=descriptors"]) == 2
+    err = capsys.readouterr().err
+    # was: "retriever DescriptorRetriever is prepared per window ..." (a class name nobody typed)
+    assert "retriever 'descriptors' is prepared per window and has no map index" in err
+    assert "retrievers with one: " in err and "pyramid" in err.split("retrievers with one: ")[1]

@@ -42,6 +42,7 @@ def run(args) -> int:
     from .. import mapindex as MI
     from ..config import parse_overrides
     from ..errors import ConfigError, InputError
+    from .. import registry
     from ..localizer import Localizer
     from ..presets import resolve
 
@@ -63,8 +64,12 @@ def run(args) -> int:
         print(f"bevclassic index: error: {e}", file=sys.stderr)
         return 2
     if not MI.supports_map_index(retriever):
-        print(f"bevclassic index: error: retriever {type(retriever).__name__} is prepared per window and has "
-              "no map index", file=sys.stderr)
+        # named as the config names it ('descriptors'), not by its class (DescriptorRetriever)
+        name = config["retriever"]["name"]
+        indexed = [n for n in registry.available("retriever")
+                   if MI.supports_map_index(registry.get("retriever", n).cls)]
+        print(f"bevclassic index: error: retriever '{name}' is prepared per window and has no map index (eval "
+              f"builds nothing ahead for it; retrievers with one: {', '.join(indexed)})", file=sys.stderr)
         return 2
     target = Path(args.target)
     if target.is_dir():
