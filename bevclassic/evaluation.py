@@ -362,9 +362,10 @@ def _drop_lines(path: Path, ids: set[str]) -> None:
 
 
 def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
-               outcome: str = "nothing was localized") -> dict[str, int]:
+               outcome: str = "nothing was localized", retriever=None) -> dict[str, int]:
     """Stop before any work when the segmenter cannot run on the samples (a dataset without
-    sensors under ``--preset fusion``); returns {segmenter used: samples}. ``validate --preset``
+    sensors under ``--preset fusion``), or ``retriever`` cannot score their grids (a learned model of
+    other cells: its ``grid_problem``); returns {segmenter used: samples}. ``validate --preset``
     runs the same check (``outcome``: what the refusal means there)."""
     from .segmentation.auto import plan
 
@@ -376,6 +377,21 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                            f"sample(s) lack (first: id {first.id!r}); {outcome}. Pick a "
                            f"segmenter that fits the data, e.g. --set segmenter.name=auto",
                            file=ds.root / "samples.jsonl", line=first.line, key="sensors")
+    grid_problem = getattr(retriever, "grid_problem", None)
+    if grid_problem is not None:
+        problems = []
+        for s in samples:
+            try:
+                problem = grid_problem(ds.grid(s))
+            except DatasetError:  # a window the reader refuses: said by the dataset checks themselves
+                continue
+            if problem:
+                problems.append((s, problem))
+        if problems:
+            first, problem = problems[0]
+            raise DatasetError(f"retriever '{cfg['retriever']['name']}': {problem}, for {len(problems)} of "
+                               f"{len(samples)} sample(s) (first: id {first.id!r}); {outcome}",
+                               file=ds.root / "dataset.json", key="grid_cells")
     return counts
 
 
@@ -459,7 +475,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     from .registry import query_resolutions
 
     ds.preflight(samples, query_resolutions_m=query_resolutions(cfg))  # dataset-wide errors stop the run
-    segmenters = _preflight(ds, samples, cfg)
+    segmenters = _preflight(ds, samples, cfg, retriever=retriever)
     check_run_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []

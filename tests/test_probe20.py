@@ -496,3 +496,26 @@ def test_index_names_a_retriever_without_map_index_as_the_config_does(tmp_path, 
     # was: "retriever DescriptorRetriever is prepared per window ..." (a class name nobody typed)
     assert "retriever 'descriptors' is prepared per window and has no map index" in err
     assert "retrievers with one: " in err and "pyramid" in err.split("retrievers with one: ")[1]
+
+
+# --- eval / validate: a learned model of other grid cells than the dataset's is said before any work -------------
+def test_learned_model_of_other_cells_is_refused_before_the_run(two_samples, tmp_path, capsys):
+    pytest.importorskip("torch")
+    from bevclassic.cli import main
+    from bevclassic.learned.nets import CrossAttentionRetriever, ModelConfig, save_model
+    from bevclassic.raster import CLASSES
+
+    model = tmp_path / "m.pt"
+    save_model(model, CrossAttentionRetriever(ModelConfig(backbone="pool", cells=4, dim=32, heads=8), CLASSES))
+    argv = ["--preset", "learned", "--set", f"retriever.options.model={model}"]
+    out = tmp_path / "r"
+    # was: every sample an error row ("InputError: key 'grid_cells': the model predicts a 4 x 4 grid ..."), the run
+    # scored 0 % (and validate --preset said "valid")
+    assert main(["eval", str(two_samples), "--out", str(out), "-q", "--no-plots", *argv]) == 1
+    err = capsys.readouterr().err
+    said = ("dataset.json, key 'grid_cells': retriever 'learned': the model predicts a 4 x 4 grid but the dataset "
+            "asks for 10 x 10 (grid_cells / cell_m), for 2 of 2 sample(s) (first: id 'synth45_00000')")
+    assert said in err and "nothing was localized" in err and not out.exists()
+    assert main(["validate", str(two_samples), *argv]) == 1
+    err = capsys.readouterr().err
+    assert said in err and "eval with this config would localize nothing" in err

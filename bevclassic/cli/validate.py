@@ -45,7 +45,7 @@ def run(args) -> int:
         resolutions = query_resolutions(config)
         # every stage's name and options, as eval checks them: an aligner option out of range was
         # "valid" here and refused by eval with the same --set
-        Localizer(config)
+        localizer = Localizer(config)
     except ConfigError as e:
         print(f"bevclassic validate: error: {e}", file=sys.stderr)
         if args.json:  # the report's own shape: a script reading stdout gets one object either way
@@ -59,7 +59,8 @@ def run(args) -> int:
         from ..evaluation import _preflight
 
         try:
-            _preflight(ds, ds.samples, config, outcome="eval with this config would localize nothing")
+            _preflight(ds, ds.samples, config, outcome="eval with this config would localize nothing",
+                       retriever=localizer.retriever)
         except DatasetError as e:
             errors.append(str(e))
     if args.json:  # one machine-readable report, valid or not (every error: the list is in memory anyway)

@@ -100,14 +100,23 @@ class LearnedRetriever:
     def _tensor(self, array: np.ndarray):
         return self._torch.from_numpy(np.ascontiguousarray(array))[None].to(self.config.device)
 
+    def grid_problem(self, grid: SearchGrid) -> str | None:
+        """Why the model cannot score ``grid`` (its cells are fixed when trained), or None. eval and ``validate
+        --preset`` ask it of every sample before any work: each sample was an error row, the run all misses."""
+        rows, cols = self.model.cfg.grid_shape
+        if grid.shape == (rows, cols):
+            return None
+        return (f"the model predicts a {rows} x {cols} grid but the dataset asks for {grid.rows} x {grid.cols} "
+                f"(grid_cells / cell_m)")
+
     def prepare(self, window: MapRaster, grid: SearchGrid) -> LearnedIndex:
         """Grid tokens of one map window (computed once, reused for every query)."""
         from .data import map_input
 
         cfg = self.model.cfg
-        if grid.shape != cfg.grid_shape:
-            raise InputError(f"the model predicts a {cfg.grid_shape[0]} x {cfg.grid_shape[1]} grid but the "
-                             f"dataset asks for {grid.rows} x {grid.cols} (grid_cells / cell_m)", key="grid_cells")
+        problem = self.grid_problem(grid)
+        if problem:
+            raise InputError(problem, key="grid_cells")
         x = map_input(window, self.model.classes, resolution=cfg.resolution)
         with self._torch.inference_mode():
             tokens = self.model.encode_map(self._tensor(x))
