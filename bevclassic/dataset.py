@@ -649,10 +649,16 @@ class Dataset:
     def load_history(self, sample: Sample, *, last: int | None = None) -> list[tuple[BEVRaster, Pose2D]]:
         """Earlier frames, oldest first, each with its pose relative to the current ego frame
         (only the ``last`` most recent ones when given: the others are not decoded)."""
+        return [(bev, rel) for _, bev, rel in self.iter_history(sample, last=last)]
+
+    def iter_history(self, sample: Sample, *, last: int | None = None) -> Iterator[tuple[int, BEVRaster, Pose2D]]:
+        """(index in ``history``, raster, rel_pose) of each earlier frame, oldest first, decoded one at a time
+        (validate held all of a sample's frames at once: 1.1 GB for 1000 of them)."""
         first = 0 if last is None else max(len(sample.history) - last, 0)
-        return [(self._load_query_png(h.query, h.query_valid, sample.query_resolution_m, sample,
-                                      f"history[{j}].query"), h.rel_pose)
-                for j, h in enumerate(sample.history) if j >= first]
+        for j, h in enumerate(sample.history):
+            if j >= first:
+                yield j, self._load_query_png(h.query, h.query_valid, sample.query_resolution_m, sample,
+                                              f"history[{j}].query"), h.rel_pose
 
     def digest(self, sample: Sample) -> str:
         """A fingerprint of what a prediction of ``sample`` is made from: its samples.jsonl
@@ -831,7 +837,7 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
                 if s.history:
-                    for j, (hq, rel) in enumerate(ds.load_history(s)):
+                    for j, hq, rel in ds.iter_history(s):
                         if hq.shape != q.shape:
                             raise DatasetError(f"history raster shape {hq.shape} != query shape {q.shape}",
                                                file=samples_path, line=s.line, key=f"history[{j}].query")

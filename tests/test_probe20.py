@@ -519,3 +519,27 @@ def test_learned_model_of_other_cells_is_refused_before_the_run(two_samples, tmp
     assert main(["validate", str(two_samples), *argv]) == 1
     err = capsys.readouterr().err
     assert said in err and "eval with this config would localize nothing" in err
+
+
+# --- validate: a long history is decoded one frame at a time ------------------------------------------------------
+def test_validate_memory_does_not_grow_with_the_history(tmp_path):
+    import tracemalloc
+
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    def peak_mb(frames: int) -> float:
+        d = tmp_path / f"d{frames}"
+        write_dataset(d, seed=46, samples=1, frames=frames, town_size_m=600.0)
+        tracemalloc.start()
+        try:
+            _, errors, summary = validate_dataset(d)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert not errors and summary["optional_fields"]["history"] == 1
+        return peak / 2 ** 20
+
+    few, many = peak_mb(3), peak_mb(200)
+    # was: every frame of the sample held at once, about 1 MB each (1.1 GB of RSS for 1000 frames)
+    assert many < few + 20, (few, many)
