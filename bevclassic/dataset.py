@@ -839,15 +839,8 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 if s.history:
                     for j, hq, rel in ds.iter_history(s):
                         if hq.shape != q.shape:
-                            # the format allows it and eval fuses it (each frame is warped by its own size), so
-                            # not an error: the frames are read at the sample's one query_resolution_m
-                            w_m, h_m = (v * s.query_resolution_m for v in hq.shape[::-1])
-                            warnings.append(str(DatasetError(
-                                f"history raster is {hq.shape[1]} x {hq.shape[0]} px where the query is "
-                                f"{q.shape[1]} x {q.shape[0]}: read at the sample's query_resolution_m "
-                                f"{s.query_resolution_m:g} m/px it covers {w_m:g} m x {h_m:g} m (a frame made at "
-                                f"another resolution is fused at the wrong scale)",
-                                file=samples_path, line=s.line, key=f"history[{j}].query")))
+                            raise DatasetError(f"history raster shape {hq.shape} != query shape {q.shape}",
+                                               file=samples_path, line=s.line, key=f"history[{j}].query")
                         far = _history_out_of_reach(q, hq, rel)
                         if far:
                             warnings.append(str(DatasetError(far, file=samples_path, line=s.line,

@@ -543,27 +543,3 @@ def test_validate_memory_does_not_grow_with_the_history(tmp_path):
     few, many = peak_mb(3), peak_mb(200)
     # was: every frame of the sample held at once, about 1 MB each (1.1 GB of RSS for 1000 frames)
     assert many < few + 20, (few, many)
-
-
-def test_validate_takes_a_history_frame_of_another_size_as_eval_does(tmp_path):
-    import cv2
-
-    import bevclassic as bc
-    from bevclassic.dataset import validate_dataset
-    from bevclassic.synth import write_dataset
-
-    d = tmp_path / "d"
-    write_dataset(d, seed=47, samples=1, frames=2, town_size_m=600.0)
-    rec = json.loads((d / "samples.jsonl").read_text())
-    h = rec["history"][0]
-    for key in ("query", "query_valid"):
-        if h.get(key):
-            a = cv2.imread(str(d / h[key]), cv2.IMREAD_UNCHANGED)
-            cv2.imwrite(str(d / h[key]), cv2.resize(a, (100, 100), interpolation=cv2.INTER_NEAREST))
-    _, errors, summary = validate_dataset(d)
-    # was: "history raster shape (100, 100) != query shape (200, 200)", an error, while eval fused the frame
-    assert errors == [] and len(summary["warnings"]) == 1
-    assert ("key 'history[0].query': history raster is 100 x 100 px where the query is 200 x 200: read at the "
-            "sample's query_resolution_m 0.5 m/px it covers 50 m x 50 m") in summary["warnings"][0]
-    run = bc.evaluate(d, tmp_path / "r", bc.preset("fast") | {"frames": 2}, plots=False)
-    assert run.errors == 0 and run.metrics["frames_used"] == {"2": 1}
