@@ -655,10 +655,23 @@ class Dataset:
         """(index in ``history``, raster, rel_pose) of each earlier frame, oldest first, decoded one at a time
         (validate held all of a sample's frames at once: 1.1 GB for 1000 of them)."""
         first = 0 if last is None else max(len(sample.history) - last, 0)
+        shape = self._png_shape(sample.query, sample, "query") if sample.query is not None else None
         for j, h in enumerate(sample.history):
             if j >= first:
+                key = f"history[{j}].query"
+                # a frame of another size is a raster of the wrong shape (validate's error): eval fused it
+                hshape = self._png_shape(h.query, sample, key) if shape is not None else None
+                if hshape is not None and hshape != shape:
+                    raise DatasetError(f"history raster shape {hshape} != query shape {shape}",
+                                       file=self.root / "samples.jsonl", line=sample.line, key=key)
                 yield j, self._load_query_png(h.query, h.query_valid, sample.query_resolution_m, sample,
-                                              f"history[{j}].query"), h.rel_pose
+                                              key), h.rel_pose
+
+    def _png_shape(self, rel: str, sample: Sample, key: str) -> tuple[int, int] | None:
+        """(H, W) of a raster from its PNG header, None when it has none (its decoder names the problem)."""
+        path = self.resolve(rel, key=key, line=sample.line)
+        ihdr = png_ihdr(path) if path.is_file() else None
+        return (int(ihdr[1]), int(ihdr[0])) if ihdr is not None else None
 
     def digest(self, sample: Sample) -> str:
         """A fingerprint of what a prediction of ``sample`` is made from: its samples.jsonl

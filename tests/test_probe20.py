@@ -543,3 +543,30 @@ def test_validate_memory_does_not_grow_with_the_history(tmp_path):
     few, many = peak_mb(3), peak_mb(200)
     # was: every frame of the sample held at once, about 1 MB each (1.1 GB of RSS for 1000 frames)
     assert many < few + 20, (few, many)
+
+
+def test_eval_refuses_a_history_frame_of_another_size_as_validate_does(tmp_path):
+    import cv2
+
+    import bevclassic as bc
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=47, samples=1, frames=2, town_size_m=600.0)
+    rec = json.loads((d / "samples.jsonl").read_text())
+    h = rec["history"][0]
+    for key in ("query", "query_valid"):
+        if h.get(key):
+            a = cv2.imread(str(d / h[key]), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(d / h[key]), cv2.resize(a, (100, 100), interpolation=cv2.INTER_NEAREST))
+    said = "key 'history[0].query': history raster shape (100, 100) != query shape (200, 200)"
+    _, errors, _ = validate_dataset(d)
+    assert len(errors) == 1 and said in errors[0]  # the format: a raster of the wrong shape is an error
+    # was: eval fused the frame without a word (as a 50 m frame at the sample's 0.5 m/px), where validate refused it
+    run = bc.evaluate(d, tmp_path / "r", bc.preset("fast") | {"frames": 2}, plots=False)
+    assert run.errors == 1
+    line = json.loads((tmp_path / "r" / "predictions.jsonl").read_text())
+    assert said in line["reason"] and "samples.jsonl:1" in line["reason"]
+    # with one frame the history is not read, so not refused
+    assert bc.evaluate(d, tmp_path / "r1", bc.preset("fast"), plots=False).errors == 0
