@@ -570,3 +570,15 @@ def test_eval_refuses_a_history_frame_of_another_size_as_validate_does(tmp_path)
     assert said in line["reason"] and "samples.jsonl:1" in line["reason"]
     # with one frame the history is not read, so not refused
     assert bc.evaluate(d, tmp_path / "r1", bc.preset("fast"), plots=False).errors == 0
+
+
+def test_eval_compare_names_are_stripped_and_none_is_blank(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    runs = []
+    for name in ("r1", "r2"):
+        (tmp_path / name).mkdir()
+        runs.append(str(tmp_path / name))
+    # was: "a, " gave a row without a name (",b" was refused); names are checked before any run is read
+    assert main(["eval-compare", *runs, "--names", "a, "]) == 2
+    assert "--names must name each run once, got 'a, '" in capsys.readouterr().err

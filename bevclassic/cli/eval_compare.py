@@ -44,7 +44,7 @@ def run(args) -> int:
         print(f"bevclassic eval-compare: error: a run folder is given twice ({', '.join(twice)})", file=sys.stderr)
         return 2
     if args.names:
-        names = args.names.split(",")
+        names = [n.strip() for n in args.names.split(",")]  # "a, b" is two names; "a, " a blank row name
         if len(names) != len(args.runs):
             print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
             return 2
