@@ -21,6 +21,10 @@ PAPER: dict[str, str] = {
 }
 
 
+#: the most rows of the "Not localized" table (the rest are counted in one row)
+REASON_ROWS = 20
+
+
 def pct(v, nd: int = 1, unit: str = "%") -> str:
     """A fraction in [0, 1] as a percentage with ``nd`` decimals (``0.4567`` -> ``"45.7%"``);
     ``"-"`` for None or NaN (an empty split). ``unit=""`` for table cells under a "%" header."""
@@ -108,8 +112,13 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
     if metrics.get("failures"):
         lines += ["", "## Not localized (ok: false)", "", "| reason | samples |", "|---|---|"]
         # a reason is free text (another tool's predictions.jsonl): a '|' or a newline in it broke the table
-        lines += [f"| {md_cell(k)} | {v} |"
-                  for k, v in sorted(metrics["failures"].items())]
+        # most common first, at most REASON_ROWS: another tool's reasons may each carry their own numbers
+        # ("no match (score 0.1234)"), one table row per declined sample
+        ranked = sorted(metrics["failures"].items(), key=lambda kv: (-kv[1], kv[0]))
+        lines += [f"| {md_cell(k)} | {v} |" for k, v in ranked[:REASON_ROWS]]
+        rest = ranked[REASON_ROWS:]
+        if rest:
+            lines.append(f"| ... {len(rest)} other reasons (metrics.json failures) | {sum(v for _, v in rest)} |")
     if pictures:
         lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in pictures]
     return "\n".join(lines) + "\n"

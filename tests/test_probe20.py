@@ -582,3 +582,21 @@ def test_eval_compare_names_are_stripped_and_none_is_blank(tmp_path, capsys):
     # was: "a, " gave a row without a name (",b" was refused); names are checked before any run is read
     assert main(["eval-compare", *runs, "--names", "a, "]) == 2
     assert "--names must name each run once, got 'a, '" in capsys.readouterr().err
+
+
+def test_report_lists_the_most_common_reasons_first_and_at_most_twenty(two_samples):
+    from bevclassic.dataset import Dataset
+    from bevclassic.metrics import score
+    from bevclassic.report import render_report
+
+    metrics, _ = score(Dataset(two_samples), {})
+    # another tool's reasons, each with its own score: one table row per declined sample
+    metrics["failures"] = {f"no match (score 0.{i:04d})": 1 for i in range(500)} | {"query empty": 7}
+    text = render_report(metrics, config={"segmenter": {"name": "query"}, "retriever": {"name": "r"},
+                                          "aligner": {"name": "a"}, "frames": 1, "top_k": 1},
+                         label="x", dataset="d")
+    table = text.split("## Not localized (ok: false)")[1].strip().splitlines()
+    rows = [r for r in table if r.startswith("| ") and not r.startswith("| reason")]
+    # was: 501 rows in name order
+    assert rows[0] == "| query empty | 7 |" and len(rows) == 21
+    assert rows[-1] == "| ... 481 other reasons (metrics.json failures) | 481 |"
