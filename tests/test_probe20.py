@@ -600,3 +600,13 @@ def test_report_lists_the_most_common_reasons_first_and_at_most_twenty(two_sampl
     # was: 501 rows in name order
     assert rows[0] == "| query empty | 7 |" and len(rows) == 21
     assert rows[-1] == "| ... 481 other reasons (metrics.json failures) | 481 |"
+
+
+def test_bev_history_below_zero_names_the_option(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["bev", str(tmp_path), "--id", "x", "--out", str(tmp_path / "b"), "--history", "-3"])
+    # was: "segmenter[lidar].max_history: -3 is out of range", an option the user did not give, after the data
+    assert e.value.code == 2
+    assert "argument --history: expected a non-negative integer, got '-3'" in capsys.readouterr().err

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import add_verbosity
+from . import add_verbosity, non_negative_int
 
 
 def _camera_hooks():
@@ -54,7 +54,7 @@ def add_arguments(p):
                    help="sensor -> ego 4x4 matrix: JSON text or a JSON file holding it (a point-cloud file input; "
                         "default identity)")
     p.add_argument("--id", default=None, help="sample id (dataset input)")
-    p.add_argument("--history", type=int, default=None,
+    p.add_argument("--history", type=non_negative_int, default=None,
                    help="earlier sweeps of sensors.lidar_history to accumulate (default: the segmenter's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="segmenter option, e.g. --set bev.ground_tol_m=0.15 (repeatable)")
