@@ -1,8 +1,9 @@
 """Named localizer configurations: the one place presets are defined.
 
 ``bevclassic presets`` lists them; ``eval/presets/<name>.json`` mirror them for
-users who prefer editing a file (``bevclassic presets --write eval/presets``
-regenerates the mirror). A preset is a plain mapping for
+users who prefer editing a file (``bevclassic presets --write eval/presets --overwrite``
+regenerates the mirror after a preset changed here; without ``--overwrite`` a mirror file
+that differs, an edited one, is kept). A preset is a plain mapping for
 :class:`~bevclassic.localizer.LocalizerConfig`; ``--set key=value`` overrides
 apply on top of it.
 """
