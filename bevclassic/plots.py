@@ -242,6 +242,10 @@ def _instructive(scores: Sequence[SampleScore], count: int) -> list[SampleScore]
     return [cand[i] for _, i in sorted(ranked)[:count]]
 
 
+#: hypotheses drawn per sample in ``hypotheses.png`` (the best ones)
+HYPOTHESES_SHOWN = 10
+
+
 def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,
                        count: int = 4) -> Path | None:
     chosen = _instructive(scores, count)
@@ -252,8 +256,11 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
     for ax, s in zip(axes[0], chosen):
         t = s.truth
         pred = preds[s.id]
+        # the best few (hypotheses come best first): another tool's line with 3000 of them took 9 s to draw, and
+        # a picture of more labels than this reads as nothing
+        shown = s.hypotheses[:HYPOTHESES_SHOWN]
         poses = [(pred.pose, pred.p_2m, "tab:red", "answer")] + [
-            (h.pose, h.p_2m, "tab:orange", f"#{i + 1}") for i, h in enumerate(s.hypotheses)]
+            (h.pose, h.p_2m, "tab:orange", f"#{i + 1}") for i, h in enumerate(shown)]
         span = 10.0
         for pose, p, color, name in poses:
             dx, dy = pose.x - t.x, pose.y - t.y
@@ -271,7 +278,8 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
         ax.set_xlabel("east of truth (m)", fontsize=7)
         ax.set_ylabel("north of truth (m)", fontsize=7)
         ax.tick_params(labelsize=7)
-        ax.set_title(f"{s.id}\nerror {s.pose_error_m:.1f} m, p_2m {s.p_2m:.2f}", fontsize=8)
+        more = f" (+{len(s.hypotheses) - len(shown)} more)" if len(s.hypotheses) > len(shown) else ""
+        ax.set_title(f"{s.id}\nerror {s.pose_error_m:.1f} m, p_2m {s.p_2m:.2f}{more}", fontsize=8)
     fig.suptitle("answer (red) and hypotheses (orange) around the truth (green, 2 m circle)", fontsize=9)
     return _save(fig, path)
 

@@ -610,3 +610,31 @@ def test_bev_history_below_zero_names_the_option(tmp_path, capsys):
     # was: "segmenter[lidar].max_history: -3 is out of range", an option the user did not give, after the data
     assert e.value.code == 2
     assert "argument --history: expected a non-negative integer, got '-3'" in capsys.readouterr().err
+
+
+def test_hypotheses_picture_draws_the_best_few_of_many(monkeypatch, tmp_path):
+    import math
+
+    from bevclassic import plots
+    from bevclassic.dataset import Hypothesis, Prediction
+    from bevclassic.geometry import Pose2D
+    from bevclassic.metrics import SampleScore
+
+    drawn = {}
+
+    def keep(fig, path):
+        drawn["fig"] = fig
+        return path
+    monkeypatch.setattr(plots, "_save", keep)
+    truth = Pose2D(100.0, 200.0, 0.0)
+    hyps = tuple(Hypothesis(Pose2D(100.0 + k, 200.0, 0.0), 0.5) for k in range(3000))  # another tool's line
+    answer = Pose2D(160.0, 200.0, 0.0)
+    score = SampleScore("s0", False, False, None, None, True, 60.0, 0.0, 1.0, 0.1, p_2m=0.95, pose_error_m=60.0,
+                        truth=truth, hypotheses=hyps)
+    pred = Prediction("s0", None, answer, p_2m=0.95, hypotheses=hyps)
+    assert plots.hypotheses_picture(tmp_path / "h.png", [score], {"s0": pred}) is not None
+    ax = drawn["fig"].axes[0]
+    # was: 3000 arrows and labels (9 s for one sample); now the answer, the best ten and the truth
+    assert len(ax.patches) == 1 + 10 + 1 + 1  # arrows + the 2 m circle
+    assert "(+2990 more)" in ax.get_title()
+    assert not math.isnan(ax.get_xlim()[0])
