@@ -135,7 +135,8 @@ class CorruptionLevel:
         # traceback asking 34 GB, a mean of 1e9 blobs / dashes / sectors ran past any patience
         for name in ("morph_px", "smear_px"):
             if getattr(self, name) > MAX_KERNEL_PX:
-                raise ValueError(f"{name} must be at most {MAX_KERNEL_PX} px (at 0.5 m/px), got {getattr(self, name)!r}")
+                raise ValueError(f"{name} must be at most {MAX_KERNEL_PX} px (at 0.5 m/px), "
+                                 f"got {getattr(self, name)!r}")
         for name in ("spurious_blobs", "false_dashes", "erase_blobs", "occlusion_blobs"):
             if getattr(self, name) > MAX_SHAPES:
                 raise ValueError(f"{name} must be at most {MAX_SHAPES:g} (a mean count per query), "
@@ -150,7 +151,8 @@ class CorruptionLevel:
                 raise ValueError(f"{name} must be [low, high] with 0 <= low <= high"
                                  f"{' (whole numbers)' if kind is int else ''}, got {v!r}")
         if self.occlusion_sectors[1] > MAX_SHAPES:
-            raise ValueError(f"occlusion_sectors must be at most {MAX_SHAPES:g} a query, got {self.occlusion_sectors!r}")
+            raise ValueError(f"occlusion_sectors must be at most {MAX_SHAPES:g} a query, "
+                             f"got {self.occlusion_sectors!r}")
         if not isinstance(self.ego_footprint, bool):
             raise ValueError(f"ego_footprint must be true or false, got {self.ego_footprint!r}")
 
