@@ -638,3 +638,19 @@ def test_hypotheses_picture_draws_the_best_few_of_many(monkeypatch, tmp_path):
     assert len(ax.patches) == 1 + 10 + 1 + 1  # arrows + the 2 m circle
     assert "(+2990 more)" in ax.get_title()
     assert not math.isnan(ax.get_xlim()[0])
+
+
+def test_eval_json_carries_the_remarks(two_samples, tmp_path, capsys):
+    from bevclassic.cli import main
+
+    samples = [json.loads(t) for t in (two_samples / "samples.jsonl").read_text().splitlines()]
+    out = tmp_path / "r"
+    out.mkdir()
+    lines = [{"id": s["id"], "cell": [0, 0], "pose": s["pose"], "ok": True, "time_s": 0.5} for s in samples]
+    (out / "predictions.jsonl").write_text("".join(json.dumps(t) + "\n" for t in lines))
+    assert main(["eval", str(two_samples), "--out", str(out), "--json", "--no-plots", "-q"]) == 0
+    cap = capsys.readouterr()
+    report = json.loads(cap.out)
+    # was: the remark on stderr only; a script reading stdout saw nothing of it
+    assert len(report["notes"]) == 1 and report["notes"][0].startswith("2 line(s) of predictions.jsonl were there")
+    assert report["notes"][0] in cap.err

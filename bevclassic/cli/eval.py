@@ -27,8 +27,8 @@ def add_arguments(p):
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--json", action="store_true",
                    help="print the results as one JSON object on stdout (nothing else goes to stdout): the "
-                        "table as printed under results, metrics.json's numbers under metrics; on a failure "
-                        "{\"error\": ..., \"exit_code\": ...}")
+                        "table as printed under results, metrics.json's numbers under metrics, the remarks "
+                        "under notes; on a failure {\"error\": ..., \"exit_code\": ...}")
     add_verbosity(p, quiet="no progress bar, only the results and remarks that matter (a stale lock taken "
                         "over, errors re-tried)",
                   verbose="also one line per sample as it finishes (stderr)")
@@ -125,6 +125,9 @@ def run(args) -> int:
                           "resumed": result.skipped, "retried": result.retried,
                           "segmenters": result.segmenters, "report": str(result.out / "report.md"),
                           "results": dict(rows),
+                          # the remarks stderr shows (every sample an error, lines taken from the folder ...): a
+                          # script reading stdout alone saw a run of 0 % and no word why
+                          "notes": list(result.notes),
                           # the numbers themselves (results holds them as the table prints them)
                           "metrics": result.metrics}, indent=2))
         say(head)
