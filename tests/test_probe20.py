@@ -654,3 +654,12 @@ def test_eval_json_carries_the_remarks(two_samples, tmp_path, capsys):
     # was: the remark on stderr only; a script reading stdout saw nothing of it
     assert len(report["notes"]) == 1 and report["notes"][0].startswith("2 line(s) of predictions.jsonl were there")
     assert report["notes"][0] in cap.err
+
+
+def test_presets_takes_one_of_write_show_json(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    with pytest.raises(SystemExit) as e:  # was: the mirror written, --show ignored without a word
+        main(["presets", "--write", str(tmp_path / "m"), "--show", "fast"])
+    assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
