@@ -663,3 +663,22 @@ def test_presets_takes_one_of_write_show_json(tmp_path, capsys):
         main(["presets", "--write", str(tmp_path / "m"), "--show", "fast"])
     assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
+
+
+def test_backbone_weights_for_a_backbone_without_weights_is_refused(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from bevclassic import registry
+    from bevclassic.cli import main
+    from bevclassic.learned.nets import CrossAttentionRetriever, ModelConfig, save_model
+    from bevclassic.raster import CLASSES
+
+    # was: trained (a pool model), the path read by nothing and not even checked
+    assert main(["train-retriever", str(tmp_path / "unread"), "--out", str(tmp_path / "m.pt"), "--quiet",
+                 "--backbone-weights", "/nonexistent.pth"]) == 2
+    assert "--backbone-weights applies to --backbone dinov2 (this run's backbone: pool)" in capsys.readouterr().err
+    model = tmp_path / "pool.pt"
+    save_model(model, CrossAttentionRetriever(ModelConfig(backbone="pool", dim=32, heads=8), CLASSES))
+    with pytest.raises(ConfigError) as e:  # was: localized, the option ignored
+        registry.create("retriever", "learned", {"model": str(model), "backbone_weights": "/nonexistent.pth"})
+    assert "retriever[learned].backbone_weights applies to a model of the dinov2 backbone" in str(e.value)
+    assert "has the pool backbone" in str(e.value)

@@ -93,6 +93,10 @@ def run(args) -> int:
         config = _config(args)
         from ..learned.retriever import MAX_THREADS
 
+        if config.model.backbone_weights and config.model.backbone != "dinov2":  # read by nothing, not even checked
+            raise ConfigError(f"--backbone-weights applies to --backbone dinov2 (this run's backbone: "
+                              f"{config.model.backbone})")
+
         if args.threads < 0:
             raise ConfigError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
         if args.threads > MAX_THREADS:

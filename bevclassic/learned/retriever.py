@@ -91,6 +91,10 @@ class LearnedRetriever:
 
         self.model = load_model(config.model, backbone_weights=config.backbone_weights,
                                 device=config.device)
+        backbone = self.model.cfg.backbone
+        if config.backbone_weights and backbone != "dinov2":  # a path nothing reads (even a missing one) ran
+            raise ConfigError(f"retriever[learned].backbone_weights applies to a model of the dinov2 backbone; "
+                              f"{config.model} has the {backbone} backbone, which has no weights file")
         self._torch = torch
 
     @property
