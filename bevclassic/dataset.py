@@ -649,10 +649,29 @@ class Dataset:
     def load_history(self, sample: Sample, *, last: int | None = None) -> list[tuple[BEVRaster, Pose2D]]:
         """Earlier frames, oldest first, each with its pose relative to the current ego frame
         (only the ``last`` most recent ones when given: the others are not decoded)."""
+        return [(bev, rel) for _, bev, rel in self.iter_history(sample, last=last)]
+
+    def iter_history(self, sample: Sample, *, last: int | None = None) -> Iterator[tuple[int, BEVRaster, Pose2D]]:
+        """(index in ``history``, raster, rel_pose) of each earlier frame, oldest first, decoded one at a time
+        (validate held all of a sample's frames at once: 1.1 GB for 1000 of them)."""
         first = 0 if last is None else max(len(sample.history) - last, 0)
-        return [(self._load_query_png(h.query, h.query_valid, sample.query_resolution_m, sample,
-                                      f"history[{j}].query"), h.rel_pose)
-                for j, h in enumerate(sample.history) if j >= first]
+        shape = self._png_shape(sample.query, sample, "query") if sample.query is not None else None
+        for j, h in enumerate(sample.history):
+            if j >= first:
+                key = f"history[{j}].query"
+                # a frame of another size is a raster of the wrong shape (validate's error): eval fused it
+                hshape = self._png_shape(h.query, sample, key) if shape is not None else None
+                if hshape is not None and hshape != shape:
+                    raise DatasetError(f"history raster shape {hshape} != query shape {shape}",
+                                       file=self.root / "samples.jsonl", line=sample.line, key=key)
+                yield j, self._load_query_png(h.query, h.query_valid, sample.query_resolution_m, sample,
+                                              key), h.rel_pose
+
+    def _png_shape(self, rel: str, sample: Sample, key: str) -> tuple[int, int] | None:
+        """(H, W) of a raster from its PNG header, None when it has none (its decoder names the problem)."""
+        path = self.resolve(rel, key=key, line=sample.line)
+        ihdr = png_ihdr(path) if path.is_file() else None
+        return (int(ihdr[1]), int(ihdr[0])) if ihdr is not None else None
 
     def digest(self, sample: Sample) -> str:
         """A fingerprint of what a prediction of ``sample`` is made from: its samples.jsonl
@@ -817,6 +836,11 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                     f"the true position ({s.pose.x:g}, {s.pose.y:g}) lies outside the sample's {what} "
                     f"{list(grid.window)}: the localizer searches only there, so this sample scores a miss",
                     file=samples_path, line=s.line, key="pose")))
+            for j, rec in enumerate((s.sensors or {}).get("lidar_history") or []):
+                far = _sweep_out_of_reach(rec)
+                if far:
+                    warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
+                                                     key=f"sensors.lidar_history[{j}].rel_pose")))
             for key, yaw in _yaws(s):
                 if abs(yaw) > 2 * math.pi + 1e-9:  # legal, but a heading in degrees (90) reads as 14 turns + 1.7 rad
                     warnings.append(str(DatasetError(
@@ -826,20 +850,29 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
                 if s.history:
-                    for j, (hq, _) in enumerate(ds.load_history(s)):
+                    for j, hq, rel in ds.iter_history(s):
                         if hq.shape != q.shape:
                             raise DatasetError(f"history raster shape {hq.shape} != query shape {q.shape}",
                                                file=samples_path, line=s.line, key=f"history[{j}].query")
+                        far = _history_out_of_reach(q, hq, rel)
+                        if far:
+                            warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
+                                                             key=f"history[{j}].rel_pose")))
             if deep and s.sensors:
                 for key, rel in _sensor_files(s.sensors):
                     if not ds.resolve(rel, key=key, line=s.line).is_file():
                         raise DatasetError(f"sensor file not found: {ds.root / rel}", file=samples_path,
                                            line=s.line, key=key)
                 if s.sensors.get("cameras"):  # from the image headers: K against the size, an EXIF turn
-                    from .camera.rig import cameras_from_sensors
+                    from .camera.rig import cameras_from_sensors, mounting_problem
 
-                    cameras_from_sensors(s.sensors, ds.root, file_for_errors=samples_path, line=s.line,
-                                         load_images=False)
+                    cams = cameras_from_sensors(s.sensors, ds.root, file_for_errors=samples_path, line=s.line,
+                                                load_images=False)
+                    for j, (cam, _) in enumerate(cams):
+                        odd = mounting_problem(cam.T_ego_cam)
+                        if odd:
+                            warnings.append(str(DatasetError(f"camera {cam.name}: {odd}", file=samples_path,
+                                                             line=s.line, key=f"sensors.cameras[{j}].T_ego_cam")))
         except (DatasetError, InputError) as e:
             errors.append(str(e))
     for m, (e, n) in bad_maps.items():
@@ -852,6 +885,41 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)},
                "warnings": warnings}
     return ds, errors, summary
+
+
+def _history_out_of_reach(query: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> str | None:
+    """Why a history frame cannot overlap the current query (None when it can). A rel_pose written as the
+    earlier frame's world pose (hundreds of metres) puts the frame off the query: fused, it adds nothing,
+    while the run still counts it among the frames used."""
+    reach = sum(0.5 * b.resolution * math.hypot(*b.shape) for b in (query, earlier))
+    d = math.hypot(rel_pose.x, rel_pose.y)
+    if d <= reach:
+        return None
+    return (f"puts this earlier frame {d:.4g} m from the current one, farther than the two rasters reach "
+            f"({reach:.0f} m): fused, it adds nothing. rel_pose is the earlier ego pose in the current ego frame "
+            f"(odometry, a few metres a frame), not a world pose")
+
+
+#: farther than this from the current ego frame, an earlier sweep's points fall off a lidar BEV of the usual size
+#: (100 m across by default; a spinning lidar's returns reach about 100 m): its rel_pose is rather a world pose
+SWEEP_REACH_M = 250.0
+
+
+def _sweep_out_of_reach(rec) -> str | None:
+    """Why a ``sensors.lidar_history`` entry's rel_pose puts its sweep off any lidar BEV (None when it does not,
+    or when it has no usable rel_pose: the reader names that)."""
+    rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
+    if not isinstance(rel, Mapping):
+        return None
+    x, y = rel.get("x"), rel.get("y")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (x, y)):
+        return None
+    d = math.hypot(x, y)
+    if d <= SWEEP_REACH_M:
+        return None
+    return (f"puts this earlier sweep {d:.4g} m from the current ego frame (over {SWEEP_REACH_M:g} m; odometry "
+            f"between sweeps is metres): accumulated, its points fall off a lidar BEV of the usual size. rel_pose is "
+            f"the earlier ego pose in the current ego frame, not a world pose")
 
 
 def _yaws(s: "Sample") -> list[tuple[str, float]]:

@@ -362,9 +362,10 @@ def _drop_lines(path: Path, ids: set[str]) -> None:
 
 
 def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
-               outcome: str = "nothing was localized") -> dict[str, int]:
+               outcome: str = "nothing was localized", retriever=None) -> dict[str, int]:
     """Stop before any work when the segmenter cannot run on the samples (a dataset without
-    sensors under ``--preset fusion``); returns {segmenter used: samples}. ``validate --preset``
+    sensors under ``--preset fusion``), or ``retriever`` cannot score their grids (a learned model of
+    other cells: its ``grid_problem``); returns {segmenter used: samples}. ``validate --preset``
     runs the same check (``outcome``: what the refusal means there)."""
     from .segmentation.auto import plan
 
@@ -376,6 +377,21 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                            f"sample(s) lack (first: id {first.id!r}); {outcome}. Pick a "
                            f"segmenter that fits the data, e.g. --set segmenter.name=auto",
                            file=ds.root / "samples.jsonl", line=first.line, key="sensors")
+    grid_problem = getattr(retriever, "grid_problem", None)
+    if grid_problem is not None:
+        problems = []
+        for s in samples:
+            try:
+                problem = grid_problem(ds.grid(s))
+            except DatasetError:  # a window the reader refuses: said by the dataset checks themselves
+                continue
+            if problem:
+                problems.append((s, problem))
+        if problems:
+            first, problem = problems[0]
+            raise DatasetError(f"retriever '{cfg['retriever']['name']}': {problem}, for {len(problems)} of "
+                               f"{len(samples)} sample(s) (first: id {first.id!r}); {outcome}",
+                               file=ds.root / "dataset.json", key="grid_cells")
     return counts
 
 
@@ -459,7 +475,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     from .registry import query_resolutions
 
     ds.preflight(samples, query_resolutions_m=query_resolutions(cfg))  # dataset-wide errors stop the run
-    segmenters = _preflight(ds, samples, cfg)
+    segmenters = _preflight(ds, samples, cfg, retriever=retriever)
     check_run_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
@@ -494,6 +510,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
             tmp.unlink()
         from . import __version__
 
+        # a folder holding predictions and no config.json: its lines are taken as this run's (the documented way
+        # to score another tool's predictions), so which of them this run did not write is said below
+        foreign = not (out / CONFIG_FILE).exists()
         for text in _check_config(out, {"preset": label, "localizer": cfg,
                                         "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
                                         "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}):
@@ -511,6 +530,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                 first = gone[0]
                 tell(f"{len(gone)} line(s) of {PREDICTIONS_FILE} name samples the dataset no longer holds (first: "
                      f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
+            if foreign:
+                taken = sum(1 for k, p in earlier.items() if k in wanted and DIGEST_KEY not in p.extra)
+                if taken:
+                    tell(f"{taken} line(s) of {PREDICTIONS_FILE} were there before this run (the folder had no "
+                         f"{CONFIG_FILE}): scored as they are, as if localized by preset {label!r} (the report and "
+                         f"{CONFIG_FILE} name this run's config, not what wrote them)")
             retry = {k for k, p in earlier.items() if k in wanted and is_error(p)}
             if retry:
                 tell(f"re-trying {len(retry)} sample(s) whose earlier run ended in an error")
@@ -740,17 +765,27 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
                 raise
 
 
+def _seconds(v) -> float | None:
+    """``v`` as a finite number of seconds, else None (a key of a line this run may not have written)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return None
+    return float(v)
+
+
 def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:
     ps = [preds[i] for i in ids if i in preds]
     if not ps:
         return {}
     wall = np.array([p.time_s for p in ps])
-    cpu = np.array([p.extra.get("cpu_s", np.nan) or np.nan for p in ps], float)
+    # cpu_s and stage_s are bevclassic's keys, which another tool's line (or a hand-edited one) may hold as
+    # anything: "cpu_s": "x" or "stage_s": [1, 2] was a traceback after every sample had been localized
+    cpu = np.array([_seconds(p.extra.get("cpu_s")) or np.nan for p in ps], float)
     stages: dict[str, list[float]] = {}
     for p in ps:
-        for k, v in (p.extra.get("stage_s") or {}).items():
-            if v is not None:
-                stages.setdefault(k, []).append(v)
+        by_stage = p.extra.get("stage_s")
+        for k, v in (by_stage.items() if isinstance(by_stage, Mapping) else ()):
+            if _seconds(v) is not None:
+                stages.setdefault(str(k), []).append(_seconds(v))
     return {"mean_time_s": float(wall.mean()), "median_time_s": float(np.median(wall)),
             "mean_cpu_ms": float(np.nanmean(cpu) * 1000) if np.isfinite(cpu).any() else None,
             "stage_mean_ms": {k: float(np.mean(v) * 1000) for k, v in stages.items()}}

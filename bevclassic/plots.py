@@ -59,14 +59,19 @@ def error_cdf(path: Path, scores: Sequence[SampleScore]) -> Path:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     n = len(scores)
+    lo, hi = 0.05, 300.0
     err = np.sort([s.error_m for s in scores if math.isfinite(s.error_m)])
     if n and err.size:
-        ax.step(err, np.arange(1, err.size + 1) / n, where="post")
+        # from 0 at the left edge to the final fraction at the right one: a step curve ends at its last
+        # error, so errors all alike (or all below the axis, 0 m on a log scale) drew nothing at all
+        x = np.concatenate([[lo], np.clip(err, lo, hi), [hi]])
+        y = np.concatenate([[0.0], np.arange(1, err.size + 1) / n, [err.size / n]])
+        ax.step(x, y, where="post")
     for d in (1, 2, 5, 10):
         ax.axvline(d, color="0.8", lw=0.8, zorder=0)
     ax.set_xscale("log")
-    ax.set_xlim(0.05, 300)
-    ax.set_ylim(0, 1)
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(0, 1.04)  # a curve at 1.0 (every sample found) lay on the frame, unseen
     ax.set_xlabel("position error (m, log)")
     ax.set_ylabel("fraction of all samples")
     ax.set_title(f"error CDF (n={n})")
@@ -122,9 +127,26 @@ def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> P
     return _save(fig, path)
 
 
+def _score_grid(cells) -> np.ndarray | None:
+    """A line's ``cell_scores`` as a (rows, cols) float array (NaN where null), or None when it is not a
+    rectangle of numbers: another tool's line may use the key otherwise (a flat list, a string), which was a
+    traceback after the run had been scored."""
+    if not isinstance(cells, list) or not cells or not all(isinstance(r, list) and r for r in cells):
+        return None
+    if len({len(r) for r in cells}) != 1:
+        return None
+    if not all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for r in cells for v in r):
+        return None
+    grid = np.array([[np.nan if v is None else float(v) for v in r] for r in cells], float)
+    grid[~np.isfinite(grid)] = np.nan
+    return grid
+
+
 def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,
                    count: int = 4) -> Path | None:
-    have = [s for s in scores if s.id in preds and preds[s.id].extra.get("cell_scores")]
+    grids = {s.id: g for s in scores if s.id in preds
+             and (g := _score_grid(preds[s.id].extra.get("cell_scores"))) is not None}
+    have = [s for s in scores if s.id in grids]
     # show misses beside hits: a page of successes teaches nothing about failure modes
     misses = [s for s in have if not s.top1][:count // 2]
     chosen = sorted([s for s in have if s.top1][:count - len(misses)] + misses, key=have.index)
@@ -133,10 +155,7 @@ def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(chosen), figsize=(3.2 * len(chosen), 3.4), squeeze=False)
     for ax, s in zip(axes[0], chosen):
-        grid = np.array([[np.nan if v is None else v for v in row] for row in preds[s.id].extra["cell_scores"]],
-                        float)
-        grid[~np.isfinite(grid)] = np.nan
-        im = ax.imshow(grid, cmap="viridis")
+        im = ax.imshow(grids[s.id], cmap="viridis")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
         if s.true_cell is not None:
             ax.add_patch(plt.Rectangle((s.true_cell[1] - 0.5, s.true_cell[0] - 0.5), 1, 1, fill=False,
@@ -223,6 +242,10 @@ def _instructive(scores: Sequence[SampleScore], count: int) -> list[SampleScore]
     return [cand[i] for _, i in sorted(ranked)[:count]]
 
 
+#: hypotheses drawn per sample in ``hypotheses.png`` (the best ones)
+HYPOTHESES_SHOWN = 10
+
+
 def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,
                        count: int = 4) -> Path | None:
     chosen = _instructive(scores, count)
@@ -233,8 +256,11 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
     for ax, s in zip(axes[0], chosen):
         t = s.truth
         pred = preds[s.id]
+        # the best few (hypotheses come best first): another tool's line with 3000 of them took 9 s to draw, and
+        # a picture of more labels than this reads as nothing
+        shown = s.hypotheses[:HYPOTHESES_SHOWN]
         poses = [(pred.pose, pred.p_2m, "tab:red", "answer")] + [
-            (h.pose, h.p_2m, "tab:orange", f"#{i + 1}") for i, h in enumerate(s.hypotheses)]
+            (h.pose, h.p_2m, "tab:orange", f"#{i + 1}") for i, h in enumerate(shown)]
         span = 10.0
         for pose, p, color, name in poses:
             dx, dy = pose.x - t.x, pose.y - t.y
@@ -252,7 +278,8 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
         ax.set_xlabel("east of truth (m)", fontsize=7)
         ax.set_ylabel("north of truth (m)", fontsize=7)
         ax.tick_params(labelsize=7)
-        ax.set_title(f"{s.id}\nerror {s.pose_error_m:.1f} m, p_2m {s.p_2m:.2f}", fontsize=8)
+        more = f" (+{len(s.hypotheses) - len(shown)} more)" if len(s.hypotheses) > len(shown) else ""
+        ax.set_title(f"{s.id}\nerror {s.pose_error_m:.1f} m, p_2m {s.p_2m:.2f}{more}", fontsize=8)
     fig.suptitle("answer (red) and hypotheses (orange) around the truth (green, 2 m circle)", fontsize=9)
     return _save(fig, path)
 

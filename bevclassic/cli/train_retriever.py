@@ -91,8 +91,16 @@ def run(args) -> int:
     # every option is checked before any dataset is read (--lr nan, --batch-size 0, --epochs 0 ...)
     try:
         config = _config(args)
+        from ..learned.retriever import MAX_THREADS
+
+        if config.model.backbone_weights and config.model.backbone != "dinov2":  # read by nothing, not even checked
+            raise ConfigError(f"--backbone-weights applies to --backbone dinov2 (this run's backbone: "
+                              f"{config.model.backbone})")
+
         if args.threads < 0:
             raise ConfigError(f"--threads must be >= 0 (0: torch's default), got {args.threads}")
+        if args.threads > MAX_THREADS:
+            raise ConfigError(f"--threads must be at most {MAX_THREADS} (0: torch's default), got {args.threads}")
     except ConfigError as e:
         print(f"bevclassic train-retriever: error: {e}", file=sys.stderr)
         return 2

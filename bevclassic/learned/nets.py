@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .._optional import require
+from ..config import option
 from ..grid import grid_shape
 
 torch = require("torch")
@@ -33,6 +34,11 @@ F = torch.nn.functional
 
 __all__ = ["ModelConfig", "Backbone", "TinyCNN", "PoolBackbone", "DinoV2Backbone", "build_backbone",
            "CrossAttentionRetriever", "retrieval_loss", "soft_target"]
+
+
+#: the widest token (``dim``) and tiny-CNN output (``tiny_channels``): the paper's tokens are 256 wide, DINOv2
+#: ViT-B's 768; dim=10^6 asked torch for 12 TB (a RuntimeError traceback), tiny_channels=10^6 for 18 TB
+MAX_WIDTH = 2048
 
 
 @dataclass(frozen=True)
@@ -61,10 +67,10 @@ class ModelConfig:
     train_backbone: bool = False
     resolution: float = 4.0
     query_size_m: float = 100.0
-    dim: int = 64
-    heads: int = 8
+    dim: int = option(64, ge=1, le=MAX_WIDTH)
+    heads: int = option(8, ge=1, le=64)
     cells: int | tuple[int, int] = 10
-    tiny_channels: int = 64
+    tiny_channels: int = option(64, ge=2, le=MAX_WIDTH)
     seed: int = 0
 
     def __post_init__(self):
@@ -382,15 +388,21 @@ def load_model(path, *, backbone_weights: str = "", device: str = "cpu") -> Cros
 
     from ..errors import InputError
 
+    from .torchfile import load_error_text, torch_file_problem
+
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder, not a model file", file=path, key="model")
     if not path.is_file():
         raise InputError("model file not found (train one with: bevclassic train-retriever "
                          "DATASET --out MODEL)", file=path, key="model")
+    problem = torch_file_problem(path)
+    if problem:
+        raise InputError(f"{problem} (a model file is written by bevclassic train-retriever)", file=path, key="model")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not a model file"
-        raise InputError(f"cannot read a torch file ({type(exc).__name__}: {exc})", file=path,
-                         key="model") from None
+        raise InputError(f"cannot read a torch file ({load_error_text(exc)})", file=path, key="model") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != "bevclassic-learned-retriever":
         raise InputError("not a bevclassic learned-retriever model (no 'format' tag)", file=path,
                          key="model")

@@ -12,11 +12,16 @@ from typing import Any
 import numpy as np
 
 from .._optional import require
+from ..config import option
 from ..errors import ConfigError, InputError
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Candidate, Retrieval
+
+#: most torch CPU threads (here and ``train-retriever --threads``): 10000 threads on 2 cores took one epoch
+#: 76 s where 1 thread takes 0.05 s
+MAX_THREADS = 256
 
 __all__ = ["LearnedRetriever", "LearnedIndex", "margin_of"]
 
@@ -70,7 +75,7 @@ class LearnedRetriever:
         backbone_weights: str = ""
         device: str = "cpu"
         candidates: int = 10
-        threads: int = 0
+        threads: int = option(0, ge=0, le=MAX_THREADS)
 
     def __init__(self, config: "LearnedRetriever.Config"):
         self.config = config
@@ -86,6 +91,10 @@ class LearnedRetriever:
 
         self.model = load_model(config.model, backbone_weights=config.backbone_weights,
                                 device=config.device)
+        backbone = self.model.cfg.backbone
+        if config.backbone_weights and backbone != "dinov2":  # a path nothing reads (even a missing one) ran
+            raise ConfigError(f"retriever[learned].backbone_weights applies to a model of the dinov2 backbone; "
+                              f"{config.model} has the {backbone} backbone, which has no weights file")
         self._torch = torch
 
     @property
@@ -95,14 +104,23 @@ class LearnedRetriever:
     def _tensor(self, array: np.ndarray):
         return self._torch.from_numpy(np.ascontiguousarray(array))[None].to(self.config.device)
 
+    def grid_problem(self, grid: SearchGrid) -> str | None:
+        """Why the model cannot score ``grid`` (its cells are fixed when trained), or None. eval and ``validate
+        --preset`` ask it of every sample before any work: each sample was an error row, the run all misses."""
+        rows, cols = self.model.cfg.grid_shape
+        if grid.shape == (rows, cols):
+            return None
+        return (f"the model predicts a {rows} x {cols} grid but the dataset asks for {grid.rows} x {grid.cols} "
+                f"(grid_cells / cell_m)")
+
     def prepare(self, window: MapRaster, grid: SearchGrid) -> LearnedIndex:
         """Grid tokens of one map window (computed once, reused for every query)."""
         from .data import map_input
 
         cfg = self.model.cfg
-        if grid.shape != cfg.grid_shape:
-            raise InputError(f"the model predicts a {cfg.grid_shape[0]} x {cfg.grid_shape[1]} grid but the "
-                             f"dataset asks for {grid.rows} x {grid.cols} (grid_cells / cell_m)", key="grid_cells")
+        problem = self.grid_problem(grid)
+        if problem:
+            raise InputError(problem, key="grid_cells")
         x = map_input(window, self.model.classes, resolution=cfg.resolution)
         with self._torch.inference_mode():
             tokens = self.model.encode_map(self._tensor(x))
