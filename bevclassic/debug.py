@@ -355,6 +355,8 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
                "heading_deg": math.degrees(result.pose.yaw_error(truth))}
     true_cell = grid.cell_of(truth.xy) if truth is not None and grid.contains(truth.xy) else None
     rated = integrity.estimates_p_2m(localizer.config)
+    # an aligner the tables were not fitted on writes a p_2m, but no threshold on it means anything
+    calibrated = rated and integrity.uncalibrated_reason(localizer.config) is None
     bundle = {
         "sample": sample_id,
         "config": config_record if config_record is not None else localizer.config.to_mapping(),
@@ -364,7 +366,8 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
         # calibration none estimates no p_2m: null, as predictions.jsonl leaves it out (0.0 read as a
         # confident rejection)
         "confidence": result.confidence, "p_2m": result.p_2m if rated else None,
-        "accept": bool(result.pose is not None and result.p_2m >= localizer.config.accept_p_2m) if rated else None,
+        "accept": (bool(result.pose is not None and result.p_2m >= localizer.config.accept_p_2m)
+                   if calibrated else None),
         "accept_p_2m": localizer.config.accept_p_2m,
         "hypotheses": [dict(h.to_dict(), error_m=h.pose.distance(truth) if truth is not None else None)
                        for h in result.hypotheses],

@@ -520,6 +520,8 @@ class P2MModel:
         except (KeyError, TypeError, ValueError) as e:
             if isinstance(e, ConfigError):
                 raise
+            if isinstance(e, KeyError):
+                raise ConfigError(f"{where}: malformed p_2m table: no key {e.args[0]!r}") from None
             raise ConfigError(f"{where}: malformed p_2m table ({type(e).__name__}: {e})") from None
         if not (len(m.mean) == len(m.scale) == len(m.coef) == len(feats)):
             raise ConfigError(f"{where}: mean/scale/coef need {len(feats)} values each")

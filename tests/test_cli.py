@@ -82,7 +82,8 @@ def test_localize_bundle(dataset, tmp_path, capsys):
     for key in ("composite", "query", "window", "overlay", "retrieval.surface"):
         assert (out / b["files"][key]).is_file(), key
     out_text = capsys.readouterr().out
-    assert ("ACCEPT" if b["accept"] else "REJECT") in out_text and "pose" in out_text
+    # the planted aligner is not the one the p_2m tables were fitted on: no decision on its p_2m
+    assert b["accept"] is None and "UNRATED" in out_text and "pose" in out_text
     assert main(["localize", str(dataset), "--id", "s000", "--out", str(tmp_path / "q"), "-q", *PLANTED_SET]) == 0
     quiet = capsys.readouterr().out.strip().splitlines()
     assert len(quiet) == 1 and quiet[0].startswith("s000: ") and "p_2m" in quiet[0]  # one line to grep

@@ -80,3 +80,11 @@ def test_localizer_bounds_p_2m_by_the_tables_own_slide_cap(tmp_path):
     bound = integrity.slide_cap(integrity.evidence(s, window).features, 0.5)
     assert bound < 0.1 < r.p_2m
     assert s.p_2m <= bound + 1e-9
+
+
+@pytest.mark.parametrize("key", ["features", "mean", "coef", "intercept"])
+def test_a_table_without_a_key_names_the_key(key):
+    d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
+    del d[key]
+    with pytest.raises(ConfigError, match=rf"t\.json: malformed p_2m table: no key '{key}'"):
+        integrity.P2MModel.from_dict(d, where="t.json")

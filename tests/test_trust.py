@@ -207,7 +207,8 @@ def test_localize_prints_accept_or_reject_at_the_preset_threshold(tmp_path, caps
 
     ds = tmp_path / "ds"
     make_planted_dataset(ds, n=2, seed=11)
-    planted = ["--set", "retriever.name=test-planted", "--set", "aligner.name=test-planted"]
+    # the planted retriever, the correlation aligner (its p_2m is the calibrated one)
+    planted = ["--set", "retriever.name=test-planted", "--set", "aligner.name=correlation"]
     for threshold, word in ((0.0, "ACCEPT"), (1.0, "REJECT")):
         out = tmp_path / f"b{threshold}"
         assert main(["localize", str(ds), "--id", "s000", "--out", str(out), *planted,
@@ -221,7 +222,8 @@ def test_localize_prints_accept_or_reject_at_the_preset_threshold(tmp_path, caps
 
 def test_localize_without_a_p_2m_says_so(tmp_path, capsys):
     """calibration none estimates no p_2m: localize prints UNRATED, not "REJECT p_2m 0.000" (a confident
-    rejection); an aligner the tables were not fitted for (ORB) gets its ACCEPT/REJECT with a note."""
+    rejection); an aligner the tables were not fitted for (ORB, here the planted one) is UNRATED too, with
+    its p_2m marked not calibrated and the reason (no threshold on such a p_2m means anything)."""
     from bevclassic.cli import main
     from test_pipeline import make_planted_dataset
 
@@ -235,10 +237,14 @@ def test_localize_without_a_p_2m_says_so(tmp_path, capsys):
     assert b["p_2m"] is None and b["accept"] is None  # not 0.0 / false: nothing was estimated
     assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "b"), *planted]) == 0
     printed = capsys.readouterr().out
-    assert ("ACCEPT" in printed or "REJECT" in printed) and "aligner 'test-planted'" in printed
+    assert "UNRATED" in printed and "ACCEPT" not in printed and "REJECT" not in printed
+    assert "(not calibrated)" in printed and "aligner 'test-planted'" in printed
+    b = json.loads((tmp_path / "b" / "bundle.json").read_text())
+    assert isinstance(b["p_2m"], float) and b["accept"] is None  # written, but no decision on it
     assert main(["localize", str(ds), "--id", "s000", "--out", str(tmp_path / "c"), *planted, "-q"]) == 0
     cap = capsys.readouterr()  # the grep-able line stays one line; the note goes to stderr
     assert cap.out.count("\n") == 1 and "aligner 'test-planted'" in cap.err
+    assert cap.out.startswith("s000: UNRATED p_2m ") and cap.out.strip().endswith("(not calibrated)")
 
 
 # -- far look-alikes and the latest frame ---------------------------------------------------

@@ -19,7 +19,8 @@ MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
 def add_arguments(p):
     sub = p.add_subparsers(dest="dataset_command", metavar="SOURCE", required=True)
 
-    n = sub.add_parser("nuscenes", help="nuScenes keyframes by the paper's protocol")
+    text = "nuScenes keyframes by the paper's protocol"
+    n = sub.add_parser("nuscenes", help=text, description=text)
     n.add_argument("--dataroot", required=True, help="nuScenes root (tables, samples/, maps/expansion/)")
     n.add_argument("--version", default="v1.0-trainval", help="tables version (default v1.0-trainval)")
     n.add_argument("--split", default="val", help="val, train, mini_val, mini_train or all (default val)")
@@ -31,7 +32,8 @@ def add_arguments(p):
                    help="500 m map crop per sample (paper, default) or one map per location")
     n.add_argument("--max-samples", type=positive_int, default=None, help="stop after this many samples")
 
-    f = sub.add_parser("from-map", help="ground-truth queries on a vector map (paper's GT-segmentation protocol)")
+    text = "ground-truth queries on a vector map (paper's GT-segmentation protocol)"
+    f = sub.add_parser("from-map", help=text, description=text)
     f.add_argument("map", help="vector map file")
     f.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
@@ -43,7 +45,8 @@ def add_arguments(p):
                    help="one shared map or a crop per sample (auto: shared when the map is small)")
     f.add_argument("--name", default=None, help="map/sample name prefix (default: the map file's stem)")
 
-    a = sub.add_parser("av2", help="an Argoverse 2 sensor log (poses, lidar sweeps, map window)")
+    text = "an Argoverse 2 sensor log (poses, lidar sweeps, map window)"
+    a = sub.add_parser("av2", help=text, description=text)
     a.add_argument("logdir", help="log folder (city_SE3_egovehicle.feather, sensors/lidar/, map/)")
     a.add_argument("--lidar", choices=("feather", "derived"), default="feather",
                    help="reference the raw feather sweeps or derived/<ts>.npz (default feather)")

@@ -45,20 +45,22 @@ def run(args) -> int:
         return 1
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
-    # calibration none estimates no p_2m: "REJECT p_2m 0.000" would read as a confident rejection
-    unrated = not estimates_p_2m(loc.config)
-    decision = "UNRATED" if unrated else ("ACCEPT" if b["accept"] else "REJECT")
-    p_text = "no p_2m (calibration none)" if unrated else f"p_2m {b['p_2m']:.3f}"
     from ..integrity import uncalibrated_reason
 
+    # calibration none estimates no p_2m: "REJECT p_2m 0.000" would read as a confident rejection; an
+    # aligner the tables were not fitted on (orb, sift) writes a p_2m no threshold can be read on
+    unrated = not estimates_p_2m(loc.config)
     why = uncalibrated_reason(loc.config)
+    decision = "UNRATED" if unrated or why else ("ACCEPT" if b["accept"] else "REJECT")
+    p_text = ("no p_2m (calibration none)" if unrated else
+              f"p_2m {b['p_2m']:.3f} (not calibrated)" if why else f"p_2m {b['p_2m']:.3f}")
     if args.quiet:  # one line a script can grep (the note on stderr, where it cannot break the grep)
         print(f"{args.sample_id}: {decision} {p_text}")
         if why:
             print(f"bevclassic localize: note: {why}", file=sys.stderr)
         return 0
     print(f"{args.sample_id}: {verdict}")
-    print(f"  {decision}    {p_text}" + ("" if unrated else f" (threshold accept_p_2m {b['accept_p_2m']:.2f})"))
+    print(f"  {decision}    {p_text}" + ("" if unrated or why else f" (threshold accept_p_2m {b['accept_p_2m']:.2f})"))
     if why:
         print(f"  note      {why}")
     if b["pose"]:

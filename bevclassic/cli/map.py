@@ -22,11 +22,13 @@ MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
 
 def add_arguments(p):
     sub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
-    info = sub.add_parser("info", help="summarise a vector map (classes, extent, repairs)")
+    text = "summarise a vector map (classes, extent, repairs)"
+    info = sub.add_parser("info", help=text, description=text)
     info.add_argument("map", help="vector map file")
     info.add_argument("--format", choices=MAP_FORMATS, default=None,
                       help="map format (default: guessed from the file)")
-    r = sub.add_parser("render", help="render a vector map (or a window of it) to a base-map PNG")
+    text = "render a vector map (or a window of it) to a base-map PNG"
+    r = sub.add_parser("render", help=text, description=text)
     r.add_argument("map", help="vector map file")
     r.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")

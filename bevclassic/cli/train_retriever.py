@@ -27,8 +27,8 @@ def add_arguments(p):
 
     add_allow_outside(p)
     p.add_argument("--epochs", type=int, default=None, help="passes over the training data (default 10)")
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None, help="peak learning rate (AdamW)")
+    p.add_argument("--batch-size", type=int, default=None, help="search windows per optimiser step (default 16)")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (AdamW; default 0.002)")
     p.add_argument("--windows-per-sample", type=int, default=None,
                    help="random search windows drawn per sample and epoch (default 4)")
     p.add_argument("--backbone", choices=("tiny", "pool", "dinov2"), default=None,
@@ -41,7 +41,8 @@ def add_arguments(p):
                         "--set model.train_backbone=true (repeatable)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: the toolkit targets shared CPU machines)")
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the window draws and the initial weights (default 0: a rerun is the same run)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
