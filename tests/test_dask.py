@@ -92,13 +92,15 @@ def _same(preds, ref):
                 [want.pose.x, want.pose.y, want.pose.yaw], abs=1e-6), sid
 
 
-def test_dask_run_equals_one_process_run(cluster, town, tmp_path):
+def test_dask_run_equals_one_process_run(cluster, town, tmp_path, capsys):
     from bevclassic.cli import main
 
     ds, _, ref = town
     out = tmp_path / "run"
     assert main(["eval", str(ds), "--out", str(out), "--scheduler", cluster["address"], "--quiet",
-                 "--no-plots"]) == 0
+                 "--no-plots", "--workers", "3"]) == 0
+    # the cluster's workers ran it: the local pool size is said to do nothing, even with --quiet
+    assert "--workers 3 is ignored with --scheduler" in capsys.readouterr().err
     preds = read_predictions(out / "predictions.jsonl")
     assert len((out / "predictions.jsonl").read_text().splitlines()) == 6  # one line per sample
     _same(preds, ref)

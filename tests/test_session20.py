@@ -49,6 +49,7 @@ def test_table_carries_its_slide_cap_and_assess_uses_it():
     assert integrity.slide_cap(feats, m.slide_cap_m) == pytest.approx(m.slide_cap_m / (2 * math.sqrt(3) * 20.0))
     # a table written before the constant was fitted keeps the old bound
     old = {k: v for k, v in d.items() if k != "slide_cap_m"}
+    old["meta"] = dict(d["meta"], cv={k: v for k, v in d["meta"]["cv"].items() if k != "slide_cap_m"})
     assert integrity.P2MModel.from_dict(old).slide_cap_m == integrity.SLIDE_CAP_M
     round_trip = integrity.P2MModel.from_dict(json.loads(json.dumps(m.to_dict())))
     assert round_trip.slide_cap_m == m.slide_cap_m
@@ -72,7 +73,7 @@ def test_localizer_bounds_p_2m_by_the_tables_own_slide_cap(tmp_path):
     window, pose = _straight_road_window(), Pose2D(262.0, 250.0, 0.0)
     _, r = _localize(window, pose)
     d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
-    d["slide_cap_m"] = 0.5
+    d["slide_cap_m"] = d["meta"]["cv"]["slide_cap_m"] = 0.5
     strict = tmp_path / "strict.json"
     strict.write_text(json.dumps(d))
     _, s = _localize(window, pose, {"calibration": str(strict)})
@@ -87,4 +88,26 @@ def test_a_table_without_a_key_names_the_key(key):
     d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
     del d[key]
     with pytest.raises(ConfigError, match=rf"t\.json: malformed p_2m table: no key '{key}'"):
+        integrity.P2MModel.from_dict(d, where="t.json")
+
+
+@pytest.mark.parametrize("value, ok", [(2.0, False), (-0.1, False), (1.0, True), (0.0, True)])
+def test_camera_min_luminance_is_a_fraction(value, ok):
+    """min_luminance is a mean RGB in [0, 1]: 2 made every camera pixel too dark, and the camera added
+    nothing without a word (probe20)."""
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    _, cfg = resolve("fast", {"segmenter": {"name": "camera", "options": {"ipm": {"min_luminance": value}}}})
+    if ok:
+        assert Localizer(cfg).segmenter.config.ipm.min_luminance == value
+    else:
+        with pytest.raises(ConfigError, match="min_luminance"):
+            Localizer(cfg)
+
+
+def test_a_table_whose_slide_cap_disagrees_with_its_fit_record_is_refused():
+    d = json.loads((integrity.CALIBRATION_DIR / "fast.json").read_text())
+    d["slide_cap_m"] = d["meta"]["cv"]["slide_cap_m"] * 2  # edited by hand, the fit's record left
+    with pytest.raises(ConfigError, match=r"t\.json: slide_cap_m 32 is not the fitted meta\.cv\.slide_cap_m 16"):
         integrity.P2MModel.from_dict(d, where="t.json")

@@ -79,7 +79,7 @@ class IPMConfig:
     ego_height_m: float = 0.9
     shadow_step_m: float = option(0.5, gt=0)
     occupied_dilate_px: int = option(1, ge=0, le=256)  # a dilation kernel: 10^6 asked for 3.6 TiB
-    min_luminance: float = 0.05
+    min_luminance: float = option(0.05, ge=0, le=1)  # a mean RGB in [0, 1]: 2 darkened every pixel
 
     def __post_init__(self):
         if self.max_range_m <= 0 or self.fine_factor < 1 or self.shadow_step_m <= 0:

@@ -108,6 +108,12 @@ def run(args) -> int:
         check_limits()
     except InputError as e:
         return failed(args, str(e), 2)
+    notes_before = []
+    if args.scheduler is not None and args.workers != 1:
+        # the cluster's workers run the tasks; a --workers 8 that did nothing was said nowhere
+        notes_before.append(f"--workers {args.workers} is ignored with --scheduler: the cluster's workers "
+                            "run the samples")
+        remark(notes_before[-1])
     try:
         result = evaluate(args.dataset, args.out, config, label=label, workers=args.workers,
                           limit=args.limit, plots=not args.no_plots, on_result=on_result, on_start=on_start,
@@ -127,7 +133,7 @@ def run(args) -> int:
                           "results": dict(rows),
                           # the remarks stderr shows (every sample an error, lines taken from the folder ...): a
                           # script reading stdout alone saw a run of 0 % and no word why
-                          "notes": list(result.notes),
+                          "notes": notes_before + list(result.notes),
                           # the numbers themselves (results holds them as the table prints them)
                           "metrics": result.metrics}, indent=2))
         say(head)
