@@ -69,7 +69,9 @@ class LocalizerConfig:
         Stage name and options (see ``bevclassic plugins`` for each stage's options).
     frames : int
         Frames fused into the query: 1 = the current frame only; n uses the current
-        frame and the n - 1 most recent ``history`` frames (fewer if the sample has fewer).
+        frame and the n - 1 most recent ``history`` frames (fewer if the sample has fewer). History
+        frames are query rasters: a BEV built from sensors fuses none (a lidar segmenter accumulates
+        its own earlier sweeps, ``sensors.lidar_history``).
     fuse : {"mean", "max"}
         How frames are fused (:func:`bevclassic.segmentation.query.accumulate_frames`).
     top_k : int
@@ -306,6 +308,16 @@ class Localizer:
         """The retriever's per-window index (build once, reuse for every sample in it)."""
         return self.retriever.prepare(window, grid)
 
+    def _bev_from_sensors(self, inputs: SensorInput) -> bool:
+        """Whether the segmenter builds this sample's BEV from its sensors (lidar, cameras), not its
+        query raster."""
+        name = self.config.segmenter.name
+        if name == "auto":
+            from .segmentation.auto import choose
+
+            return choose(inputs.query is not None, inputs.sensors) in ("lidar", "camera", "fusion")
+        return name in ("lidar", "camera", "fusion")
+
     def fuse_history(self, current: BEVRaster, history: Sequence[tuple[BEVRaster, Pose2D]]) -> BEVRaster:
         """Fuse the ``frames - 1`` most recent history frames (oldest first) into ``current``."""
         from .segmentation.query import accumulate_frames
@@ -335,7 +347,10 @@ class Localizer:
         with watch("segment"):
             query = self.segmenter.segment(inputs)
         with watch("fuse"):
-            fused = self.fuse_history(query, history)
+            # history frames carry query rasters, the kind of the sample's own `query`; into a BEV built from
+            # sensors instead they would mix another source (synth and the AV2 builder write map-made ones:
+            # frames=3 lifted a simulated lidar run from 66.7 to 100 % within 2 m, probe20)
+            fused = self.fuse_history(query, () if self._bev_from_sensors(inputs) else history)
             frames_used = 1 + (min(len(history), self.config.frames - 1) if fused is not query else 0)
             latest = query if frames_used > 1 else None
             if tuple(fused.classes) != tuple(window.classes):

@@ -111,3 +111,22 @@ def test_a_table_whose_slide_cap_disagrees_with_its_fit_record_is_refused():
     d["slide_cap_m"] = d["meta"]["cv"]["slide_cap_m"] * 2  # edited by hand, the fit's record left
     with pytest.raises(ConfigError, match=r"t\.json: slide_cap_m 32 is not the fitted meta\.cv\.slide_cap_m 16"):
         integrity.P2MModel.from_dict(d, where="t.json")
+
+
+def test_history_query_rasters_are_not_fused_into_a_bev_built_from_sensors(tmp_path):
+    """A synthetic lidar dataset with history: its history frames are map-made query rasters. The query
+    preset fuses them; the lidar preset, whose BEV comes from the sweep, must not (probe20: frames=3 lifted
+    a lidar run from 66.7 to 100 % within 2 m by fusing them)."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=5, samples=1, level="clean", frames=3, sensors=("lidar",))
+    ds = Dataset(tmp_path / "d")
+    s = ds.samples[0]
+    assert len(s.history) == 2 and s.sensors and s.sensors.get("lidar")
+    fast = Localizer(resolve("fast", {"frames": 3})[1]).localize_sample(ds, s)
+    lidar = Localizer(resolve("lidar", {"frames": 3})[1]).localize_sample(ds, s)
+    assert fast.frames_used == 3
+    assert lidar.frames_used == 1
