@@ -24,7 +24,6 @@ def run(args) -> int:
     check_out_dir(args.out)  # before any work
     check_own_folder(args.out, "bundle.json", "localize bundle")
     from ..config import parse_overrides
-    from ..integrity import estimates_p_2m
     from ..dataset import Dataset
     from ..debug import write_bundle
     from ..errors import ConfigError
@@ -47,20 +46,22 @@ def run(args) -> int:
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
     from ..integrity import uncalibrated_reason
 
-    # calibration none estimates no p_2m: "REJECT p_2m 0.000" would read as a confident rejection; an
-    # aligner the tables were not fitted on (orb, sift) writes a p_2m no threshold can be read on
-    unrated = not estimates_p_2m(loc.config)
+    # the bundle decides (debug.write_bundle): p_2m null under calibration none, where "REJECT p_2m 0.000"
+    # would read as a confident rejection; accept null also for an aligner the tables were not fitted on
+    # (orb, sift), whose p_2m no threshold can be read on
     why = uncalibrated_reason(loc.config)
-    decision = "UNRATED" if unrated or why else ("ACCEPT" if b["accept"] else "REJECT")
+    unrated = b["p_2m"] is None
+    decided = b["accept"] is not None
+    decision = ("ACCEPT" if b["accept"] else "REJECT") if decided else "UNRATED"
     p_text = ("no p_2m (calibration none)" if unrated else
-              f"p_2m {b['p_2m']:.3f} (not calibrated)" if why else f"p_2m {b['p_2m']:.3f}")
+              f"p_2m {b['p_2m']:.3f}" + ("" if decided else " (not calibrated)"))
     if args.quiet:  # one line a script can grep (the note on stderr, where it cannot break the grep)
         print(f"{args.sample_id}: {decision} {p_text}")
         if why:
             print(f"bevclassic localize: note: {why}", file=sys.stderr)
         return 0
     print(f"{args.sample_id}: {verdict}")
-    print(f"  {decision}    {p_text}" + ("" if unrated or why else f" (threshold accept_p_2m {b['accept_p_2m']:.2f})"))
+    print(f"  {decision}    {p_text}" + (f" (threshold accept_p_2m {b['accept_p_2m']:.2f})" if decided else ""))
     if why:
         print(f"  note      {why}")
     if b["pose"]:
