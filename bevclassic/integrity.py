@@ -525,7 +525,8 @@ class P2MModel:
             raise ConfigError(f"{where}: malformed p_2m table ({type(e).__name__}: {e})") from None
         if not (len(m.mean) == len(m.scale) == len(m.coef) == len(feats)):
             raise ConfigError(f"{where}: mean/scale/coef need {len(feats)} values each")
-        fitted = ((m.meta.get("cv") or {}) if isinstance(m.meta.get("cv"), Mapping) else {}).get("slide_cap_m")
+        cv = m.meta.get("cv")
+        fitted = cv.get("slide_cap_m") if isinstance(cv, Mapping) else None
         if fitted is not None and fitted != m.slide_cap_m:
             # the fit's record beside the value used: a hand edit of one of them would go unseen
             raise ConfigError(f"{where}: slide_cap_m {m.slide_cap_m:g} is not the fitted "

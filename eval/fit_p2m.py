@@ -158,6 +158,11 @@ def calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
                      for b in range(bins) if (idx == b).any()) / len(p))
 
 
+def fit_score(p: np.ndarray, y: np.ndarray) -> float:
+    """What the fit's choices minimise, out of fold: ECE + Brier."""
+    return calibration_error(p, y) + float(np.mean((p - y) ** 2))
+
+
 def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
     """Logistic probabilities of each sample from a model fitted without its fold."""
     ug = sorted(set(groups))
@@ -177,12 +182,12 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     scores = {}
     for l2 in L2_GRID:
         p = out_of_fold(X, y, groups, l2)
-        scores[l2] = (calibration_error(p, y) + float(np.mean((p - y) ** 2)), p)
+        scores[l2] = (fit_score(p, y), p)
     l2 = min(scores, key=lambda k: scores[k][0])
     p_oof = scores[l2][1]
     p_iso = cross_fitted_isotonic(p_oof, y)
     logistic_score = scores[l2][0]
-    iso_score = calibration_error(p_iso, y) + float(np.mean((p_iso - y) ** 2))
+    iso_score = fit_score(p_iso, y)
     use_iso = iso_score < logistic_score
     cap_m, cap_scores = choose_slide_cap(p_iso if use_iso else p_oof, y, X)
     report = {"l2": l2, "cv_logistic": {"ece": calibration_error(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
@@ -222,7 +227,7 @@ def choose_slide_cap(p: np.ndarray, y: np.ndarray, X: np.ndarray) -> tuple[float
     scores = {}
     for c in SLIDE_CAP_GRID:
         q = np.minimum(p, integrity.slide_caps(along, c))
-        scores[c] = round(calibration_error(q, y) + float(np.mean((q - y) ** 2)), 6)
+        scores[c] = round(fit_score(q, y), 6)
     best = min(scores.values())
     chosen = min(c for c, v in scores.items() if v <= best + SLIDE_CAP_TOLERANCE)
     return chosen, {str(c): v for c, v in scores.items()}
