@@ -308,15 +308,11 @@ class Localizer:
         """The retriever's per-window index (build once, reuse for every sample in it)."""
         return self.retriever.prepare(window, grid)
 
-    def _bev_from_sensors(self, inputs: SensorInput) -> bool:
-        """Whether the segmenter builds this sample's BEV from its sensors (lidar, cameras), not its
-        query raster."""
-        name = self.config.segmenter.name
-        if name == "auto":
-            from .segmentation.auto import choose
+    def _bev_from_sensors(self, query: bool, sensors) -> bool:
+        """Whether the segmenter builds a sample's BEV (with or without a query raster) from its sensors."""
+        from .segmentation.auto import builds_from_sensors
 
-            return choose(inputs.query is not None, inputs.sensors) in ("lidar", "camera", "fusion")
-        return name in ("lidar", "camera", "fusion")
+        return builds_from_sensors(self.config.segmenter.name, query, sensors)
 
     def fuse_history(self, current: BEVRaster, history: Sequence[tuple[BEVRaster, Pose2D]]) -> BEVRaster:
         """Fuse the ``frames - 1`` most recent history frames (oldest first) into ``current``."""
@@ -350,7 +346,8 @@ class Localizer:
             # history frames carry query rasters, the kind of the sample's own `query`; into a BEV built from
             # sensors instead they would mix another source (synth and the AV2 builder write map-made ones:
             # frames=3 lifted a simulated lidar run from 66.7 to 100 % within 2 m, probe20)
-            fused = self.fuse_history(query, () if self._bev_from_sensors(inputs) else history)
+            fused = self.fuse_history(query, () if self._bev_from_sensors(inputs.query is not None, inputs.sensors)
+                                      else history)
             frames_used = 1 + (min(len(history), self.config.frames - 1) if fused is not query else 0)
             latest = query if frames_used > 1 else None
             if tuple(fused.classes) != tuple(window.classes):
@@ -397,7 +394,9 @@ class Localizer:
         window as a view of it; ``timings["index"]`` is the time that took (0 when the
         map's index was in memory already), ``timings["prepare"]`` the window's share.
         """
-        inputs, history = load_inputs(dataset, sample, frames=self.config.frames)
+        # history rasters a sensor BEV will not fuse (localize) are not read either
+        sensor_bev = self._bev_from_sensors(sample.query is not None, sample.sensors)
+        inputs, history = load_inputs(dataset, sample, frames=1 if sensor_bev else self.config.frames)
         grid = dataset.grid(sample)
         key = (sample.map, grid)
         prep = index_s = 0.0

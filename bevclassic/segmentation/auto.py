@@ -24,7 +24,7 @@ from ..raster import BEVRaster
 from ..registry import register
 from ..stages import SensorInput
 
-__all__ = ["AutoSegmenter", "NEEDS", "choose", "plan"]
+__all__ = ["AutoSegmenter", "NEEDS", "SENSOR_SEGMENTERS", "choose", "plan", "builds_from_sensors"]
 
 
 def _content(query: bool, sensors: Mapping | None) -> tuple[bool, bool, bool]:
@@ -40,6 +40,16 @@ NEEDS: dict[str, tuple[str, Callable[[bool, bool, bool], bool]]] = {
     "fusion": ("sensors.lidar and/or sensors.cameras", lambda q, l, c: l or c),
     "auto": ("a 'query' raster, sensors.lidar or sensors.cameras", lambda q, l, c: q or l or c),
 }
+
+
+#: the segmenters that build the BEV from a sample's sensors rather than take its query raster
+SENSOR_SEGMENTERS = ("fusion", "lidar", "camera")
+
+
+def builds_from_sensors(name: str, query: bool, sensors: Mapping | None) -> bool:
+    """Whether segmenter ``name`` builds a sample's BEV (with or without a query raster and these
+    ``sensors``) from the sensors."""
+    return (choose(query, sensors) if name == "auto" else name) in SENSOR_SEGMENTERS
 
 
 def choose(query: bool, sensors: Mapping | None) -> str | None:
@@ -91,7 +101,7 @@ class AutoSegmenter:
     def __init__(self, config: "AutoSegmenter.Config"):
         self.config = config
         self._stages: dict[str, Any] = {}
-        for name in ("fusion", "lidar", "camera"):
+        for name in SENSOR_SEGMENTERS:
             if getattr(config, name):  # options given: check them now, not at the first sample
                 self._stage(name)
 
