@@ -850,10 +850,7 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
                 if s.history:
-                    for j, hq, rel in ds.iter_history(s):
-                        if hq.shape != q.shape:
-                            raise DatasetError(f"history raster shape {hq.shape} != query shape {q.shape}",
-                                               file=samples_path, line=s.line, key=f"history[{j}].query")
+                    for j, hq, rel in ds.iter_history(s):  # a frame of another shape: iter_history's error
                         far = _history_out_of_reach(q, hq, rel)
                         if far:
                             warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
