@@ -26,6 +26,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Mapping, Sequence
 
+import numpy as np
+
 from . import integrity, registry
 from .config import from_mapping, option, to_mapping
 from .dataset import Hypothesis
@@ -314,14 +316,21 @@ class Localizer:
 
         return builds_from_sensors(self.config.segmenter.name, query, sensors)
 
-    def fuse_history(self, current: BEVRaster, history: Sequence[tuple[BEVRaster, Pose2D]]) -> BEVRaster:
-        """Fuse the ``frames - 1`` most recent history frames (oldest first) into ``current``."""
+    def fuse_history(self, current: BEVRaster, history: Sequence[tuple[BEVRaster, Pose2D]]
+                     ) -> tuple[BEVRaster, int]:
+        """Fuse the ``frames - 1`` most recent history frames (oldest first) into ``current``.
+
+        Returns the fused raster and the frames it fused: ``current`` and those of the recent history
+        frames whose observed area can overlap it (one that cannot adds nothing to it, and counting it
+        would report a fusion that did not happen).
+        """
         from .segmentation.query import accumulate_frames
 
         n = self.config.frames - 1
-        if n <= 0 or not history:
-            return current
-        return accumulate_frames(current, list(history)[-n:], fuse=self.config.fuse)
+        recent = [f for f in list(history)[-n:] if observed_boxes_overlap(current, *f)] if n > 0 else []
+        if not recent:
+            return current, 1
+        return accumulate_frames(current, recent, fuse=self.config.fuse), 1 + len(recent)
 
     def localize(self, inputs: SensorInput, window: MapRaster, grid: SearchGrid, *, index: Any = None,
                  history: Sequence[tuple[BEVRaster, Pose2D]] = ()) -> LocalizationResult:
@@ -346,9 +355,8 @@ class Localizer:
             # history frames carry query rasters, the kind of the sample's own `query`; into a BEV built from
             # sensors instead they would mix another source (synth and the AV2 builder write map-made ones:
             # frames=3 lifted a simulated lidar run from 66.7 to 100 % within 2 m, probe20)
-            fused = self.fuse_history(query, () if self._bev_from_sensors(inputs.query is not None, inputs.sensors)
-                                      else history)
-            frames_used = 1 + (min(len(history), self.config.frames - 1) if fused is not query else 0)
+            fused, frames_used = self.fuse_history(
+                query, () if self._bev_from_sensors(inputs.query is not None, inputs.sensors) else history)
             latest = query if frames_used > 1 else None
             if tuple(fused.classes) != tuple(window.classes):
                 fused = fused.with_classes(window.classes)
@@ -437,6 +445,29 @@ class Localizer:
             tp = time.perf_counter()
             index = self.prepare(window, grid)
         return index, index_s, time.perf_counter() - tp
+
+
+def observed_boxes_overlap(current: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> bool:
+    """Whether the bounding box of ``earlier``'s observed pixels, placed by ``rel_pose`` (its ego frame in
+    ``current``'s), overlaps that of ``current``'s: False when the earlier frame cannot add evidence."""
+    import cv2
+
+    from .geometry import pixel_transform
+
+    def box(raster: BEVRaster) -> np.ndarray | None:  # corners in continuous pixels, (x = column, y = row)
+        rows, cols = np.nonzero(raster.valid)
+        if not len(rows):
+            return None
+        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+        return np.array([[c0, r0], [c1, r0], [c1, r1], [c0, r1]], np.float64)
+
+    mine, theirs = box(current), box(earlier)
+    if mine is None or theirs is None:
+        return False
+    t = pixel_transform(current.frame.pixel_from_ego(), rel_pose, earlier.frame.pixel_from_ego())
+    placed = theirs @ t[:2, :2].T + t[:2, 2]
+    area, _ = cv2.intersectConvexConvex(mine.astype(np.float32), placed.astype(np.float32))
+    return area > 0.0
 
 
 def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchGrid,

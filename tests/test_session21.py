@@ -1,0 +1,55 @@
+"""Session 21: the frames a localization fused are the frames that could add evidence."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bevclassic.geometry import EgoFrame, Pose2D
+from bevclassic.raster import CLASSES, BEVRaster
+
+
+def _localizer(frames: int):
+    from bevclassic.localizer import Localizer, LocalizerConfig
+    from bevclassic.presets import resolve
+
+    return Localizer(LocalizerConfig.from_mapping(resolve("fast", {"frames": frames})[1]))
+
+
+def _frame(seed: int, valid: np.ndarray | None = None) -> BEVRaster:
+    frame = EgoFrame.square(100.0, 0.5)
+    layers = (np.random.default_rng(seed).random((len(CLASSES), *frame.shape)) > 0.7).astype(np.float32)
+    return BEVRaster(layers, CLASSES, frame, valid)
+
+
+@pytest.mark.parametrize("rel, used", [(Pose2D(5.0, 0.0, 0.0), 2), (Pose2D(-99.0, 0.0, 0.0), 2),
+                                       (Pose2D(-101.0, 0.0, 0.0), 1), (Pose2D(300.0, -40.0, 1.0), 1),
+                                       (Pose2D(0.0, 0.0, np.pi / 4), 2)])
+def test_a_history_frame_counts_only_where_it_can_overlap(rel, used):
+    loc = _localizer(3)
+    current, earlier = _frame(0), _frame(1)
+    fused, n = loc.fuse_history(current, [(earlier, rel)])
+    assert n == used
+    if used == 1:  # nothing of the earlier frame reaches the current canvas: the current frame as it is
+        assert fused is current
+    else:
+        assert not np.array_equal(fused.layers, current.layers)
+
+
+def test_the_observed_boxes_decide_not_the_canvases():
+    # the earlier frame observed only its rear 10 m; placed 60 m behind, its canvas overlaps the current
+    # one but what it observed does not
+    loc = _localizer(2)
+    valid = np.zeros(EgoFrame.square(100.0, 0.5).shape, bool)
+    valid[180:, :] = True  # rows 180-199: ego x in (-50, -40] m
+    earlier = _frame(1, valid)
+    current = _frame(0)
+    assert loc.fuse_history(current, [(earlier, Pose2D(-60.0, 0.0, 0.0))])[1] == 1
+    assert loc.fuse_history(current, [(earlier, Pose2D(-5.0, 0.0, 0.0))])[1] == 2
+
+
+def test_frames_counts_the_most_recent_history_only():
+    loc = _localizer(2)  # one history frame: the most recent, even when it cannot overlap and an older one can
+    current = _frame(0)
+    history = [(_frame(1), Pose2D(-5.0, 0.0, 0.0)), (_frame(2), Pose2D(400.0, 0.0, 0.0))]
+    assert loc.fuse_history(current, history)[1] == 1
+    assert _localizer(1).fuse_history(current, history) == (current, 1)
