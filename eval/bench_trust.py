@@ -56,6 +56,13 @@ SETS = {
     # session 20, a stress set, not a goal: Manhattan-grid towns (`--style grid`), every block a look-alike;
     # the tables are fitted on organic towns only (p2m_notes.md, session 20: grid tuning rows measured, not adopted)
     "stress: synthetic grid noisy, 160 (180-183)": ("synth-grid", "noisy", (180, 181, 182, 183), 40, "fast"),
+    # session 21: the paper's accumulated frames and the sensor presets at more than one seed (the sets above of
+    # those are 10-50 queries of one or two seeds)
+    "synthetic noisy, 4 frames, 160 (184-187)": ("synth", "noisy", (184, 185, 186, 187), 40, "fast", 4),
+    "synthetic hard, 4 frames, 160 (188-191)": ("synth", "hard", (188, 189, 190, 191), 40, "fast", 4),
+    "synthetic noisy, 8 frames, 120 (192-194)": ("synth", "noisy", (192, 193, 194), 40, "fast", 8),
+    "lidar (simulated) noisy, 120 (195-198)": ("synth-lidar", "noisy", (195, 196, 197, 198), 30, "lidar"),
+    "fusion (simulated) noisy, 40 (205, 206)": ("synth-fusion", "noisy", (205, 206), 20, "fusion"),
 }
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 
