@@ -20,8 +20,11 @@ streams, so it is identical whatever the number of samples:
   0.2 deg per step);
 * ``sensors`` (optional): ``"lidar"`` calls ``bevclassic.lidar.simulate_sweep`` and
   stores ``sensors/<id>_lidar.bin`` in the ego frame (``nuscenes_bin``: float32 x, y,
-  z, intensity, ring; ``kitti_bin`` when the simulator gives no ring); ``"camera"`` calls ``bevclassic.camera.simulate.simulate_cameras`` and stores
-  the shots with ``bevclassic.camera.simulate.write_camera_files`` (JPEGs + K, T_ego_cam).
+  z, intensity, ring; ``kitti_bin`` when the simulator gives no ring) and, with ``frames > 1``, one sweep
+  at each history pose as ``sensors.lidar_history`` (``sensors/<id>_lidar_h<j>.bin``, oldest first, with
+  the history's drifted odometry as ``rel_pose``), which the ``lidar`` segmenter accumulates;
+  ``"camera"`` calls ``bevclassic.camera.simulate.simulate_cameras`` and stores the shots with
+  ``bevclassic.camera.simulate.write_camera_files`` (JPEGs + K, T_ego_cam).
 
 A ``synth.json`` next to ``dataset.json`` records the generator settings, so any
 dataset can be regenerated exactly.
@@ -51,7 +54,8 @@ RAIN_PROB = 0.2
 SENSORS = ("lidar", "camera")
 
 # sub-streams of sample_rng(seed, i, stream=...)
-_POSE, _CORRUPT, _HISTORY, _SENSOR = 0, 1, 2, 3
+# (the history sweeps have their own, so a dataset's current sweeps and cameras are those of frames=1)
+_POSE, _CORRUPT, _HISTORY, _SENSOR, _LIDAR_HISTORY = 0, 1, 2, 3, 4
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,20 @@ def _lidar_hook():
         raise MissingExtraError("sensors=('lidar',) needs bevclassic.lidar.simulate_sweep, which could not "
                                 f"be imported ({e})") from e
     return simulate_sweep
+
+
+def _write_sweep(out: Path, rel: str, cloud) -> dict:
+    """Store ``cloud`` (ego frame) at ``out / rel`` as float32 records; its ``sensors`` keys."""
+    (out / rel).parent.mkdir(parents=True, exist_ok=True)
+    n = len(cloud.xyz)
+    inten = cloud.intensity if cloud.intensity is not None else np.zeros(n)
+    cols = [np.asarray(cloud.xyz, np.float32), np.asarray(inten, np.float32)[:, None]]
+    fmt = "kitti_bin"
+    if cloud.ring is not None:
+        cols.append(np.asarray(cloud.ring, np.float32)[:, None])
+        fmt = "nuscenes_bin"
+    np.concatenate(cols, 1).astype("<f4").tofile(out / rel)
+    return {"lidar": rel, "lidar_format": fmt, "T_ego_lidar": np.eye(4).tolist()}
 
 
 def _camera_hook():
@@ -150,7 +168,8 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
         (out / "synth.json").write_text(json.dumps({
             "generator": "bevclassic.synth.write_dataset", "seed": seed, "samples": samples,
             "level": asdict(lv), "frames": frames, "sensors": list(sensors), "town_seed": town.seed,
-            "town_size_m": town.bounds[2] - town.bounds[0], "window_m": window_m, "style": town.style, "query_m": query_m, "resolution": resolution,
+            "town_size_m": town.bounds[2] - town.bounds[0], "window_m": window_m, "style": town.style,
+            "query_m": query_m, "resolution": resolution,
             "step_m": step_m, "night_prob": NIGHT_PROB, "rain_prob": RAIN_PROB,
             "odometry": asdict(odo)}, indent=2, default=str) + "\n")
         for i in range(samples):
@@ -181,19 +200,14 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
                 srng = sample_rng(seed, i, stream=_SENSOR)
                 sensor_entry = {}
                 if lidar is not None:
-                    cloud = lidar(town, pose, rain=rain, rng=srng)
-                    rel_l = f"sensors/{sid}_lidar.bin"
-                    (out / "sensors").mkdir(parents=True, exist_ok=True)
-                    n = len(cloud.xyz)
-                    inten = cloud.intensity if cloud.intensity is not None else np.zeros(n)
-                    cols = [np.asarray(cloud.xyz, np.float32), np.asarray(inten, np.float32)[:, None]]
-                    fmt = "kitti_bin"
-                    if cloud.ring is not None:
-                        cols.append(np.asarray(cloud.ring, np.float32)[:, None])
-                        fmt = "nuscenes_bin"
-                    np.concatenate(cols, 1).astype("<f4").tofile(out / rel_l)
-                    sensor_entry.update({"lidar": rel_l, "lidar_format": fmt,
-                                         "T_ego_lidar": np.eye(4).tolist()})
+                    sensor_entry.update(_write_sweep(out, f"sensors/{sid}_lidar.bin",
+                                                     lidar(town, pose, rain=rain, rng=srng)))
+                    if frames > 1:  # the history queries' earlier poses and drifted odometry
+                        lrng = sample_rng(seed, i, stream=_LIDAR_HISTORY)
+                        sensor_entry["lidar_history"] = [
+                            dict(_write_sweep(out, f"sensors/{sid}_lidar_h{j}.bin",
+                                              lidar(town, p, rain=rain, rng=lrng)), rel_pose=rp.to_dict())
+                            for j, (p, rp) in enumerate(zip(earlier, rel))]
                 if camera is not None:
                     simulate_cameras, write_camera_files = camera
                     shots = simulate_cameras(town, pose, night=night, rain=rain, rng=srng)

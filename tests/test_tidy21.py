@@ -1,0 +1,59 @@
+"""Session 21's tidy-up (eval/results/tidy21_notes.md): defects earlier sessions found and left (probe18-20
+notes), each test asserting what a user now sees."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+# --- synth --frames K --sensors lidar: K lidar sweeps, not one ------------------------------------------
+@pytest.fixture(scope="module")
+def small_town():
+    from bevclassic.synth import make_town
+
+    return make_town(5, size_m=600)
+
+
+def _on_obstacles(town, cloud, pose) -> float:
+    """Fraction of a sweep's returns above 1 m that land on (or next to) a town obstacle when placed at ``pose``."""
+    import cv2
+
+    near = cv2.dilate((np.asarray(town.obstacle_height) > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    rc = town.frame.rowcol(pose.transform(cloud.xyz[cloud.xyz[:, 2] > 1.0][:, :2])).astype(int)
+    inside = (rc >= 0).all(1) & (rc[:, 0] < near.shape[0]) & (rc[:, 1] < near.shape[1])
+    return float(near[rc[inside, 0], rc[inside, 1]].mean())
+
+
+def test_synth_lidar_history_holds_one_sweep_per_history_frame_at_its_pose(tmp_path, small_town):
+    """probe20: `synth --frames 3 --sensors lidar` wrote the history as query PNGs only, so a simulated lidar
+    dataset had one sweep whatever `frames` said. Each history frame now has its sweep in
+    sensors.lidar_history, simulated at that frame's pose and carrying its (drifted) odometry rel_pose."""
+    pytest.importorskip("bevclassic.lidar.simulate")
+    from bevclassic.dataset import Dataset, validate_dataset
+    from bevclassic.geometry import Pose2D
+    from bevclassic.lidar import read_point_cloud
+    from bevclassic.segmentation.lidar import load_sweeps
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "f3", seed=5, samples=2, frames=3, sensors=("lidar",), town=small_town)
+    write_dataset(tmp_path / "f1", seed=5, samples=2, frames=1, sensors=("lidar",), town=small_town)
+    _, errors, _ = validate_dataset(tmp_path / "f3")
+    assert errors == []
+    ds, one = Dataset(tmp_path / "f3"), Dataset(tmp_path / "f1")
+    for s, s1 in zip(ds.samples, one.samples):
+        hist = s.sensors["lidar_history"]
+        assert len(hist) == 2 == len(s.history)
+        # the segmenter reads the current sweep and both earlier ones
+        assert len(load_sweeps(s.sensors, ds.root)) == 3
+        # the current sweep is the one a frames=1 dataset holds (history sweeps draw from their own stream)
+        assert (ds.sensor_path(s.sensors["lidar"]).read_bytes() == one.sensor_path(s1.sensors["lidar"]).read_bytes())
+        for rec, frame in zip(hist, s.history):
+            rel = Pose2D.from_dict(rec["rel_pose"])
+            assert rel == frame.rel_pose and rec["lidar_format"] == "nuscenes_bin"
+            cloud = read_point_cloud(ds.sensor_path(rec["lidar"]), rec["lidar_format"])
+            assert len(cloud) > 1000
+            # placed by its rel_pose the sweep's walls fall on the town's buildings; placed at now's pose they do not
+            assert _on_obstacles(small_town, cloud, s.pose.compose(rel)) > 0.9
+            assert _on_obstacles(small_town, cloud, s.pose) < 0.6
