@@ -57,3 +57,45 @@ def test_synth_lidar_history_holds_one_sweep_per_history_frame_at_its_pose(tmp_p
             # placed by its rel_pose the sweep's walls fall on the town's buildings; placed at now's pose they do not
             assert _on_obstacles(small_town, cloud, s.pose.compose(rel)) > 0.9
             assert _on_obstacles(small_town, cloud, s.pose) < 0.6
+
+
+# --- point-cloud intensity: every reader's field read, one range check, the field named --------------
+@pytest.mark.parametrize("data", ["binary", "ascii"])
+@pytest.mark.parametrize("field", ["intensity", "reflectance", "i"])
+def test_pcd_intensity_fields_kept_exactly_by_open3d_and_a_bad_one_named_by_its_field(tmp_path, field, data):
+    """open3d's legacy reader dropped a .pcd's intensity; the tensor reader keeps every field, and 'i' /
+    'reflectance' are read as intensity. A negative one was named "key 'intensity'" whatever the file calls it."""
+    pytest.importorskip("open3d")
+    from bevclassic.errors import InputError
+    from bevclassic.lidar.io import read_point_cloud
+    from test_lidar_io import _sweep, write_pcd
+
+    xyz, inten, ring = _sweep()
+    cloud = read_point_cloud(write_pcd(tmp_path / "s.pcd", xyz, {field: inten, "ring": ring}, data=data))
+    assert np.array_equal(cloud.xyz, xyz) and np.array_equal(cloud.ring, ring)
+    assert cloud.intensity is not None and np.array_equal(cloud.intensity, inten)
+    inten[:4] = -2.0
+    bad = write_pcd(tmp_path / "neg.pcd", xyz, {field: inten}, data=data)
+    with pytest.raises(InputError) as e:
+        read_point_cloud(bad)
+    assert e.value.file == str(bad) and e.value.key == field
+    assert "4 of 300 intensities are outside 0..65535 (e.g. -2)" in str(e.value)
+
+
+def test_npy_intensity_out_of_range_names_its_column_or_field(tmp_path):
+    from bevclassic.errors import InputError
+    from bevclassic.lidar.io import read_point_cloud
+    from test_lidar_io import _sweep
+
+    xyz, inten, _ = _sweep()
+    inten[7] = 70000.0  # above 16 bits
+    np.save(tmp_path / "plain.npy", np.c_[xyz, inten])
+    rec = np.zeros(len(xyz), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("reflectance", "f4")])
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec["reflectance"] = inten
+    np.save(tmp_path / "named.npy", rec)
+    for name, key in (("plain.npy", "intensity (column 3)"), ("named.npy", "reflectance")):
+        with pytest.raises(InputError) as e:
+            read_point_cloud(tmp_path / name)
+        assert e.value.file == str(tmp_path / name) and e.value.key == key
+        assert "1 of 300 intensities are outside 0..65535 (e.g. 70000)" in str(e.value)

@@ -244,7 +244,7 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
     reader = {"nuscenes_bin": _read_bin, "kitti_bin": _read_bin, "npy": _read_npy, "npz": _read_npz,
               "pcd": _read_open3d, "ply": _read_open3d, "feather": _read_feather}[fmt]
     try:
-        xyz, inten, ring = reader(path, fmt)
+        xyz, inten, ring, inten_key = reader(path, fmt)
     except InputError:
         raise
     except zipfile.BadZipFile as exc:  # a traceback: np.load's zip error is none of the others
@@ -252,7 +252,7 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
                          f"short?)", file=path) from None
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(f"cannot read as {fmt}: {exc}", file=path) from exc
-    cloud = _clean(path, xyz, inten, ring, min_points)
+    cloud = _clean(path, xyz, inten, ring, min_points, inten_key=inten_key)
     if T is not None:
         from ..geometry import rigid_transform_problem
 
@@ -264,8 +264,20 @@ def read_point_cloud(path: str | Path, fmt: str | None = None, *, T: np.ndarray 
     return cloud
 
 
-def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
-    for name, a in (("x, y, z", xyz), ("intensity", inten)):
+def _intensity_problem(values: np.ndarray) -> str | None:
+    """Why finite ``values`` cannot be return strengths, or None: the one range check of every format."""
+    # a return strength is never negative, nor above 16 bits: a signed column or another quantity read as
+    # intensity would weigh the paint test wrongly
+    bad = (values < 0) | (values > _MAX_INTENSITY)
+    if not bad.any():
+        return None
+    return (f"{int(bad.sum())} of {len(values)} intensities are outside 0..{_MAX_INTENSITY:g} "
+            f"(e.g. {float(values[bad][0]):g})")
+
+
+def _clean(path, xyz, inten, ring, min_points, *, inten_key: str = "intensity") -> PointCloud:
+    """The cloud of a reader's columns; ``inten_key`` names where the intensities were read (a field, a column)."""
+    for name, a in (("x, y, z", xyz), (inten_key, inten)):
         # an .npy of strings converted or raised; one of booleans put every point at (1, 1, 1)
         if a is not None and np.asarray(a).dtype.kind not in "iuf":
             raise InputError(f"{name} must be numbers, got dtype {np.asarray(a).dtype}", file=path)
@@ -286,15 +298,9 @@ def _clean(path, xyz, inten, ring, min_points) -> PointCloud:
             finite &= ok
         else:  # a column of NaN is an intensity the sensor did not give: the points stand ("0 of N finite")
             inten = None
-    if inten is not None:
-        # a return strength is never negative, nor above 16 bits (the .bin formats' layout check says the
-        # same): a signed column or another quantity read as intensity would weigh the paint test wrongly
-        vals = inten[finite]
-        bad = (vals < 0) | (vals > _MAX_INTENSITY)
-        if bad.any():
-            raise InputError(f"{int(bad.sum())} of {len(vals)} intensities are outside 0..{_MAX_INTENSITY:g} "
-                             f"(e.g. {float(vals[bad][0]):g}): a return strength, in the sensor's units",
-                             file=path, key="intensity")
+    problem = None if inten is None else _intensity_problem(inten[finite])
+    if problem:
+        raise InputError(f"{problem}: a return strength, in the sensor's units", file=path, key=inten_key)
     n_drop = int(n - finite.sum())
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
@@ -329,7 +335,7 @@ def _columns(arr: np.ndarray, path) -> tuple:
                          f"point per row (x, y, z[, intensity[, ring]]): transpose it", file=path)
     inten = arr[:, 3] if arr.shape[1] >= 4 else None
     ring = arr[:, 4] if arr.shape[1] >= 5 else None  # kept by _clean only when it is a laser index
-    return arr[:, :3], inten, ring
+    return arr[:, :3], inten, ring, "intensity (column 3)"
 
 
 def _named_columns(arr: np.ndarray, path) -> tuple:
@@ -341,12 +347,13 @@ def _named_columns(arr: np.ndarray, path) -> tuple:
         raise InputError(f"a structured array needs fields x, y and z; {missing} missing (fields: {list(names)})",
                          file=path, key=", ".join(missing))
     a = arr.reshape(-1)
-    inten = next((a[k] for k in _INTENSITY_FIELDS if k in names), None)
+    inten_key = next((k for k in _INTENSITY_FIELDS if k in names), "intensity")
+    inten = a[inten_key] if inten_key in names else None
     ring = next((a[k] for k in _RING_FIELDS if k in names), None)
     for k in ("x", "y", "z"):
         if a[k].dtype.kind not in "iuf" or a[k].dtype.shape:
             raise InputError(f"field {k!r} must be numbers, got dtype {a[k].dtype}", file=path, key=k)
-    return np.stack([a["x"], a["y"], a["z"]], 1), inten, ring
+    return np.stack([a["x"], a["y"], a["z"]], 1), inten, ring, inten_key
 
 
 def _read_bin(path: Path, fmt: str):
@@ -383,11 +390,9 @@ def _bin_layout_problem(arr: np.ndarray, fmt: str) -> str | None:
     if far.mean() > 0.01:
         return (f"{int(far.sum())} of {len(rows)} points lie more than {_MAX_COORD_M:g} m from the "
                 f"sensor")
-    inten = rows[:, 3]
-    bad = (inten < 0) | (inten > _MAX_INTENSITY)
-    if bad.any():
-        return (f"{int(bad.sum())} of {len(rows)} intensities are outside 0..{_MAX_INTENSITY:g} "
-                f"(e.g. {float(inten[bad][0]):g})")
+    problem = _intensity_problem(rows[:, 3])
+    if problem:
+        return problem
     if fmt == "nuscenes_bin":
         ring = rows[:, 4]
         bad = (ring != np.round(ring)) | (ring < 0) | (ring > _MAX_RING)
@@ -468,7 +473,7 @@ def _read_npz(path: Path, fmt: str):
                 if a is not None and a.reshape(-1).shape[0] != len(xyz):
                     raise InputError(f"array '{name}' has {a.size} values for {len(xyz)} points",
                                      file=path, key=name)
-            return xyz, inten, ring
+            return xyz, inten, ring, "intensity"
         if "points" in keys:
             return _columns(np.asarray(z["points"]), path)
         raise InputError(f"expected arrays 'xyz' (+ intensity, laser_number) or 'points', found "
@@ -491,10 +496,10 @@ def _read_open3d(path: Path, fmt: str):
         why = " (open3d could not parse its header: keywords in capitals, as FIELDS, POINTS, DATA?)" \
             if not len(xyz) and fmt == "pcd" else ""
         raise InputError(f"open3d read {len(xyz)} points where the header declares {n}{why}", file=path)
-    inten = next((fields[k] for k in _INTENSITY_FIELDS if k in fields), None)
+    inten_key = next((k for k in _INTENSITY_FIELDS if k in fields), "intensity")
     ring = next((fields[k] for k in _RING_FIELDS if k in fields), None)
     # an rgb/colors field is colour, not return intensity: it is not used
-    return xyz, inten, ring
+    return xyz, fields.get(inten_key), ring, inten_key
 
 
 #: field names read as intensity / laser index from .pcd and .ply, first match wins
@@ -712,4 +717,4 @@ def _read_feather(path: Path, fmt: str):
     xyz = np.stack([table[c].to_numpy().astype(np.float64) for c in ("x", "y", "z")], 1)
     inten = table["intensity"].to_numpy().astype(np.float64) if "intensity" in cols else None
     ring = table["laser_number"].to_numpy() if "laser_number" in cols else None
-    return xyz, inten, ring
+    return xyz, inten, ring, "intensity"
