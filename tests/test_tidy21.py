@@ -99,3 +99,63 @@ def test_npy_intensity_out_of_range_names_its_column_or_field(tmp_path):
             read_point_cloud(tmp_path / name)
         assert e.value.file == str(tmp_path / name) and e.value.key == key
         assert "1 of 300 intensities are outside 0..65535 (e.g. 70000)" in str(e.value)
+
+
+# --- train-retriever: max_offset_m bounded by the training windows -------------------------------------------
+@pytest.fixture(scope="module")
+def query_set(tmp_path_factory, small_town):
+    from bevclassic.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("q") / "d"
+    write_dataset(root, seed=6, samples=3, town=small_town)  # 500 m windows
+    return root
+
+
+def test_train_retriever_refuses_an_offset_beyond_any_window_naming_the_key(tmp_path, capsys, query_set):
+    """probe20: `--set max_offset_m=1e9` trained: every random window was clamped to the map's corner, left
+    the truth out and fell back to the sample's own window, without a word."""
+    pytest.importorskip("torch")
+    from bevclassic.cli import main
+    from bevclassic.errors import ConfigError
+    from bevclassic.learned.train import TrainConfig
+
+    out = tmp_path / "m.pt"
+    assert main(["train-retriever", str(query_set), "--out", str(out), "--quiet", "--epochs", "1",
+                 "--backbone", "tiny", "--set", "max_offset_m=1e9"]) == 2
+    assert ("train-retriever.max_offset_m: 1000000000.0 is out of range (allowed: in [0, 10000])"
+            in capsys.readouterr().err)
+    assert not out.exists() and not (tmp_path / "m.pt.partial").exists()
+    with pytest.raises(ConfigError) as e:  # the library too
+        TrainConfig(max_offset_m=1e9)
+    assert str(e.value) == "TrainConfig.max_offset_m: 1000000000.0 is out of range (allowed: in [0, 10000])"
+
+
+def test_train_retriever_says_when_offsets_leave_windows_without_their_truth(tmp_path, capsys, query_set):
+    """An offset within the range but not below half a window's edge (250 m on 500 m windows) replaces many
+    draws by the sample's own window: said, naming the sample; 249 m is not."""
+    pytest.importorskip("torch")
+    from bevclassic.cli import main
+
+    for offset, said in ((250, True), (249, False)):
+        out = tmp_path / f"m{offset}.pt"
+        assert main(["train-retriever", str(query_set), "--out", str(out), "--quiet", "--epochs", "1",
+                     "--backbone", "tiny", "--set", f"max_offset_m={offset}"]) == 0
+        err = capsys.readouterr().err
+        note = (f"note: max_offset_m {offset} is not below half the smallest training window's edge, 250 m "
+                f"(sample synth6_00000, {query_set / 'samples.jsonl'}:1)")
+        assert (note in err) is said, err
+        assert out.is_file()
+
+
+def test_train_retriever_offset_below_half_the_window_draws_windows_that_hold_the_truth(query_set):
+    pytest.importorskip("torch")
+    from bevclassic.dataset import Dataset
+    from bevclassic.learned.nets import ModelConfig
+    from bevclassic.learned.train import TrainingSet
+
+    data = TrainingSet(Dataset(query_set), ModelConfig(backbone="tiny"))
+    pairs = data.draw(np.random.default_rng(0), windows_per_sample=8, max_offset_m=249.0)
+    moved = [(item, w) for item, w in pairs if w != item.window]
+    assert len(moved) >= 15  # 7 random draws per sample, nearly all kept
+    for item, (x0, y0, x1, y1) in moved:
+        assert x0 <= item.xy[0] <= x1 and y0 <= item.xy[1] <= y1

@@ -113,6 +113,11 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     train_sets = [Dataset(d, allow_outside=args.allow_outside_paths) for d in args.datasets]
     val = Dataset(args.val, allow_outside=args.allow_outside_paths) if args.val else None
+    from ..learned.train import max_offset_note
+
+    note = max_offset_note(train_sets, config.max_offset_m)
+    if note:
+        print(f"bevclassic train-retriever: note: {note}", file=sys.stderr)
     from .._io import first_spellings
 
     # the val scores of samples trained on read as held-out ones; a set given twice weighs double

@@ -20,7 +20,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from .._optional import require
-from ..config import check_options
+from ..config import check_options, option
 from ..dataset import Dataset
 from ..errors import DatasetError
 from ..grid import SearchGrid
@@ -31,7 +31,11 @@ torch = require("torch")
 
 from .nets import CrossAttentionRetriever, ModelConfig, count_parameters, retrieval_loss  # noqa: E402
 
-__all__ = ["TrainConfig", "TrainResult", "TrainingSet", "train", "evaluate"]
+__all__ = ["TrainConfig", "TrainResult", "TrainingSet", "train", "evaluate", "MAX_OFFSET_M", "max_offset_note"]
+
+#: the largest ``max_offset_m``: half a 20 km window (the paper's is 200 m for 500 m windows); 1e9 trained, every
+#: random window clamped to a map corner, left the truth out and was replaced by the sample's own, without a word
+MAX_OFFSET_M = 10_000.0
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,9 @@ class TrainConfig:
     lambda_ce : weight of the soft-target cross-entropy term of the paper's loss
     sigma_d : metres, width of the Gaussian soft target over cell centres
     windows_per_sample : random search windows drawn per sample and epoch
-    max_offset_m : the truth's offset from the window centre, per axis (paper: 200 m)
+    max_offset_m : the truth's offset from the window centre, per axis (paper: 200 m), at most
+        :data:`MAX_OFFSET_M`; a draw further than half its window's edge leaves the truth out and is replaced
+        by the sample's own window (:func:`max_offset_note`)
     augment : random query heading and world rotation / mirror
     seed : data order and augmentation seed
     device : torch device to train on ("cpu", "cuda", ...)
@@ -59,7 +65,7 @@ class TrainConfig:
     lambda_ce: float = 1.0
     sigma_d: float = 25.0
     windows_per_sample: int = 4
-    max_offset_m: float = 200.0
+    max_offset_m: float = option(200.0, ge=0, le=MAX_OFFSET_M)
     augment: bool = True
     seed: int = 0
     device: str = "cpu"
@@ -200,6 +206,30 @@ def _batch_loss(model, batch: list[Example], *, lambda_ce: float, sigma_d: float
         total = total + retrieval_loss(logits, tgt, d2, lambda_ce=lambda_ce, sigma_d=sigma_d) * len(exs)
         logits_all.append((logits.detach().cpu(), tgt.cpu()))
     return total / len(batch), logits_all
+
+
+def max_offset_note(datasets: Sequence[Dataset], max_offset_m: float) -> str | None:
+    """What ``max_offset_m`` does to the smallest training window, when it is not below half its edge (else None).
+
+    A window centred more than half its edge from the truth does not hold it: such a draw is replaced by the
+    sample's own window, so fewer random windows are trained on than ``windows_per_sample`` says
+    (:func:`~bevclassic.synth.search_window.perturbed_window` refuses such an offset outright).
+    """
+    smallest = None  # (half edge, dataset, sample)
+    for dataset in datasets:
+        for s in dataset:
+            if s.pose is None or s.query is None:  # not trained on
+                continue
+            b = dataset.window_bounds(s)
+            half = min(b[2] - b[0], b[3] - b[1]) / 2
+            if smallest is None or half < smallest[0]:
+                smallest = (half, dataset, s)
+    if smallest is None or max_offset_m < smallest[0]:
+        return None
+    half, dataset, s = smallest
+    return (f"max_offset_m {max_offset_m:g} is not below half the smallest training window's edge, {half:g} m "
+            f"(sample {s.id}, {dataset.root / 'samples.jsonl'}:{s.line}): a random window drawn further from the "
+            f"truth does not hold it and is replaced by the sample's own window")
 
 
 def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainConfig(), val: Dataset | None = None,
