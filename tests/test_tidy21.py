@@ -159,3 +159,47 @@ def test_train_retriever_offset_below_half_the_window_draws_windows_that_hold_th
     assert len(moved) >= 15  # 7 random draws per sample, nearly all kept
     for item, (x0, y0, x1, y1) in moved:
         assert x0 <= item.xy[0] <= x1 and y0 <= item.xy[1] <= y1
+
+
+# --- a learned model of other classes than the data's is refused, naming the classes and the model file ----
+def _renamed_classes(src, dst, old: str, new: str):
+    import shutil
+
+    shutil.copytree(src, dst)
+    head = json.loads((dst / "dataset.json").read_text())
+    head["classes"] = [new if c == old else c for c in head["classes"]]
+    (dst / "dataset.json").write_text(json.dumps(head))
+    return dst
+
+
+def test_a_learned_model_of_other_classes_is_refused_naming_them_and_the_model(tmp_path, capsys, query_set):
+    """probe20: a model trained with `divider` scored a dataset whose bit 5 is `lane_line` without a word (the
+    divider input all empty, classes being matched by name)."""
+    pytest.importorskip("torch")
+    from bevclassic.cli import main
+    from bevclassic.dataset import Dataset
+    from bevclassic.errors import DatasetError
+    from bevclassic.learned.nets import load_model
+    from bevclassic.learned.train import TrainConfig, evaluate, train
+
+    model = tmp_path / "m.pt"
+    assert main(["train-retriever", str(query_set), "--out", str(model), "--quiet", "--epochs", "1",
+                 "--backbone", "tiny"]) == 0
+    other = _renamed_classes(query_set, tmp_path / "lane", "divider", "lane_line")
+    capsys.readouterr()
+    assert main(["eval", str(other), "--preset", "learned", "--set", f"retriever.options.model={model}",
+                 "--out", str(tmp_path / "run"), "--no-plots", "-q"]) == 1
+    said = (f"{model}, key 'classes': the model was trained on classes drivable_area, ped_crossing, walkway, "
+            f"stop_line, carpark_area, divider; the data has no 'divider' (its classes: drivable_area, ped_crossing, "
+            f"walkway, stop_line, carpark_area, lane_line; the model does not read 'lane_line')")
+    err = capsys.readouterr().err
+    assert "3 of 3 sample(s) ended in an error" in err and f"InputError: {said[:150]}" in err  # eval cuts it short
+    rows = [json.loads(t) for t in (tmp_path / "run" / "predictions.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 and all(not r["ok"] and said in r["reason"] for r in rows)
+    # training on both, or scoring the model on the other: refused naming that dataset's dataset.json
+    with pytest.raises(DatasetError) as e:
+        train([Dataset(query_set), Dataset(other)], config=TrainConfig(epochs=1), max_steps=1)
+    assert e.value.file == str(other / "dataset.json") and e.value.key == "classes"
+    with pytest.raises(DatasetError) as e:
+        evaluate(load_model(model), Dataset(other))
+    assert e.value.file == str(other / "dataset.json") and "the data has no 'divider'" in str(e.value)

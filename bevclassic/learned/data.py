@@ -20,7 +20,7 @@ from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 
 __all__ = ["query_input", "map_input", "downsample_map", "cell_targets", "Example",
-           "random_window", "augment"]
+           "random_window", "augment", "classes_problem"]
 
 
 def _area_resize(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -100,6 +100,22 @@ def downsample_map(window: MapRaster, resolution: float) -> tuple[np.ndarray, Ma
     stack = _area_resize(window.layers[:, :h * k, :w * k].astype(np.float32), (h, w))
     frame = MapFrame((x0, y1 - h * resolution, x0 + w * resolution, y1), resolution)
     return np.concatenate([stack, np.ones((1, h, w), np.float32)]), frame
+
+
+def classes_problem(model_classes: Sequence[str], classes: Sequence[str]) -> str | None:
+    """Why inputs of ``classes`` do not fit a model of ``model_classes``, or None.
+
+    Inputs are matched to the model's classes by name: a model class the data lacks would be an empty input
+    channel (a model trained with ``divider`` scored ``lane_line`` data without a word, probe20).
+    """
+    missing = [c for c in model_classes if c not in classes]
+    if not missing:
+        return None
+    unread = [c for c in classes if c not in model_classes]
+    return (f"the model was trained on classes {', '.join(model_classes)}; the data has no "
+            f"{', '.join(repr(c) for c in missing)} (its classes: {', '.join(classes)}"
+            + (f"; the model does not read {', '.join(repr(c) for c in unread)}" if unread else "")
+            + "): train a model on this data's classes")
 
 
 def map_input(window: MapRaster, classes: Sequence[str], *, resolution: float) -> np.ndarray:

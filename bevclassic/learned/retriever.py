@@ -115,12 +115,15 @@ class LearnedRetriever:
 
     def prepare(self, window: MapRaster, grid: SearchGrid) -> LearnedIndex:
         """Grid tokens of one map window (computed once, reused for every query)."""
-        from .data import map_input
+        from .data import classes_problem, map_input
 
         cfg = self.model.cfg
         problem = self.grid_problem(grid)
         if problem:
             raise InputError(problem, key="grid_cells")
+        problem = classes_problem(self.model.classes, window.classes)
+        if problem:
+            raise InputError(problem, file=self.config.model, key="classes")
         x = map_input(window, self.model.classes, resolution=cfg.resolution)
         with self._torch.inference_mode():
             tokens = self.model.encode_map(self._tensor(x))

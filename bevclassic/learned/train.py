@@ -25,7 +25,8 @@ from ..dataset import Dataset
 from ..errors import DatasetError
 from ..grid import SearchGrid
 from ..geometry import MapFrame
-from .data import Example, augment, cell_targets, downsample_map, map_input, query_input, random_window
+from .data import (Example, augment, cell_targets, classes_problem, downsample_map, map_input, query_input,
+                   random_window)
 
 torch = require("torch")
 
@@ -118,6 +119,7 @@ class TrainingSet:
         self.items: list[_Item] = []
         for dataset in datasets:
             path = dataset.root / "samples.jsonl"
+            _check_classes(dataset, self.classes)
             for s in dataset:
                 if s.pose is None or s.query is None:
                     continue
@@ -178,6 +180,12 @@ def _check_grid(dataset: Dataset, grid: SearchGrid, cfg: ModelConfig) -> None:
         raise DatasetError(f"dataset grid {grid.rows} x {grid.cols} cells != model cells "
                            f"{cfg.grid_shape[0]} x {cfg.grid_shape[1]}", file=dataset.root / "dataset.json",
                            key="grid_cells")
+
+
+def _check_classes(dataset: Dataset, model_classes) -> None:
+    problem = classes_problem(model_classes, dataset.classes)
+    if problem:
+        raise DatasetError(problem, file=dataset.root / "dataset.json", key="classes")
 
 
 def _clip(window, frame: MapFrame):
@@ -335,6 +343,7 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
     lam = config.lambda_ce if config else 1.0
     sig = config.sigma_d if config else 25.0
     cfg = model.cfg
+    _check_classes(dataset, model.classes)
     model.eval()
     device = next(model.parameters()).device
     rows = []
