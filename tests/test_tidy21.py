@@ -203,3 +203,50 @@ def test_a_learned_model_of_other_classes_is_refused_naming_them_and_the_model(t
     with pytest.raises(DatasetError) as e:
         evaluate(load_model(model), Dataset(other))
     assert e.value.file == str(other / "dataset.json") and "the data has no 'divider'" in str(e.value)
+
+
+# --- bev --T: what is taken, said by the help and by each error, naming the option --------------------------
+@pytest.mark.parametrize("given, said", [
+    ("missing.json", "--T missing.json: no such file; --T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or "
+                     "a JSON file holding only that matrix"),
+    ("eye", "--T eye: not a JSON matrix and no such file; --T takes a 4x4 matrix"),
+    ("cal.json", "--T cal.json: holds a JSON object (keys: T_ego_lidar), not a matrix; --T takes a 4x4 matrix"),
+])
+def test_bev_T_says_what_it_takes(tmp_path, capsys, monkeypatch, given, said):
+    """A mistyped file name was "--T is not valid JSON: Expecting value: line 1 column 1 (char 0)", and a
+    calibration record {"T_ego_lidar": ...} "must be a finite 4x4 matrix of numbers" (probe19)."""
+    from bevclassic.cli import main
+    from test_session19 import _sweep
+
+    monkeypatch.chdir(tmp_path)
+    _sweep().tofile("a.bin")
+    eye = np.eye(4).tolist()
+    (tmp_path / "cal.json").write_text(json.dumps({"T_ego_lidar": eye}))
+    (tmp_path / "only.json").write_text(json.dumps(eye))
+    base = ["bev", "a.bin", "--format", "kitti_bin", "-q"]
+    assert main(base + ["--out", "bad", "--T", given]) == 1
+    err = capsys.readouterr().err
+    assert said in err and "sensors.T_ego_lidar" not in err, err
+    assert not (tmp_path / "bad" / "bev.png").exists()
+    assert main(base + ["--out", "good", "--T", "only.json"]) == 0  # the file holding only the matrix is taken
+
+
+def test_bev_of_a_sweep_without_intensity_warns_nothing(small_town):
+    """All-zero intensities (a sensor that gives none, stored as 0) divided 0 by 0 in the paint score: a
+    RuntimeWarning on stderr from the library."""
+    import warnings
+
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.lidar import lidar_bev, simulate_sweep
+    from bevclassic.lidar.io import PointCloud
+    from bevclassic.synth.poses import sample_drive_pose
+
+    pose = sample_drive_pose(small_town, np.random.default_rng(0))
+    sweep = simulate_sweep(small_town, pose, rng=np.random.default_rng(1))
+    dark = PointCloud(sweep.xyz, np.zeros(len(sweep), np.float32), sweep.ring)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        bev = lidar_bev(dark, frame=EgoFrame.square(100.0, 0.5))
+    layers = dict(zip(bev.raster.classes, bev.raster.layers.sum(axis=(1, 2))))
+    assert layers["drivable_area"] > 1000  # the road still comes from the geometry
+    assert layers["ped_crossing"] == layers["stop_line"] == layers["divider"] == 0  # no paint from no intensity

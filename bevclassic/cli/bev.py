@@ -51,8 +51,8 @@ def add_arguments(p):
                    help="lidar format of a file: nuscenes_bin, kitti_bin, npy, npz, pcd, ply, feather "
                         "(default: from the file name)")
     p.add_argument("--T", default=None,
-                   help="sensor -> ego 4x4 matrix: JSON text or a JSON file holding it (a point-cloud file input; "
-                        "default identity)")
+                   help="sensor -> ego 4x4 matrix, as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only "
+                        "that matrix (a point-cloud file input; default identity)")
     p.add_argument("--id", default=None, help="sample id (dataset input)")
     p.add_argument("--history", type=non_negative_int, default=None,
                    help="earlier sweeps of sensors.lidar_history to accumulate (default: the segmenter's)")
@@ -132,7 +132,12 @@ def _load_input(args):
         from .._io import json_loads
 
         text, where = args.T, "--T"
-        if not args.T.lstrip().startswith("[") and Path(args.T).is_file():  # a calibration file holding the matrix
+        taken = "--T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only that matrix"
+        if not args.T.lstrip().startswith("["):
+            if not Path(args.T).is_file():  # a mistyped file name was "not valid JSON: Expecting value"
+                looks_like_path = args.T.lower().endswith(".json") or "/" in args.T or "\\" in args.T
+                raise InputError(f"--T {args.T}: " + ("no such file" if looks_like_path else "not a JSON matrix "
+                                                      "and no such file") + f"; {taken}")
             where = f"--T {args.T}"
             try:
                 text = Path(args.T).read_text(encoding="utf-8")
@@ -141,10 +146,12 @@ def _load_input(args):
         try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
             sensors["T_ego_lidar"] = json_loads(text)
         except json.JSONDecodeError as e:
-            raise InputError(f"{where} is not valid JSON (a 4x4 matrix as JSON text, or a file holding one): "
-                             f"{e}") from None
+            raise InputError(f"{where} is not valid JSON ({e}); {taken}") from None
         except RecursionError:
             raise InputError(f"{where} is nested too deeply") from None
+        if isinstance(sensors["T_ego_lidar"], dict):  # a calibration record, {"T_ego_lidar": ...} or the like
+            keys = ", ".join(list(map(str, sensors["T_ego_lidar"]))[:5]) or "none"
+            raise InputError(f"{where}: holds a JSON object (keys: {keys}), not a matrix; {taken}")
         from ..geometry import rigid_transform_problem
 
         # checked here, naming the option: the reader names the dataset's key (sensors.T_ego_lidar)
