@@ -250,3 +250,26 @@ def test_bev_of_a_sweep_without_intensity_warns_nothing(small_town):
     layers = dict(zip(bev.raster.classes, bev.raster.layers.sum(axis=(1, 2))))
     assert layers["drivable_area"] > 1000  # the road still comes from the geometry
     assert layers["ped_crossing"] == layers["stop_line"] == layers["divider"] == 0  # no paint from no intensity
+
+
+# --- synth: a town too large says what the size counts ---------------------------------------------------
+def test_a_town_too_large_says_what_is_counted_and_what_fits(capsys, tmp_path):
+    """probe20: "--town-size 20000: ... would be 40000 x 40000 px x 1 layer(s), about 47.68 GiB": the 32 bytes
+    a pixel of the town builder's peak were behind the size, which "1 layer(s)" did not explain."""
+    from bevclassic.cli import main
+    from bevclassic.raster import set_max_raster_mb
+    from bevclassic.synth import make_town
+
+    assert main(["synth", "--out", str(tmp_path / "big"), "--town-size", "20000", "--samples", "1", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert ("20000 m synthetic town at 0.5 m/px (its builder holds 32 bytes a pixel at its peak, counted as that "
+            "many one-byte layers: masks, height fields, the class map; a town of at most about 4096 m fits the "
+            "limit) would be 40000 x 40000 px x 32 layer(s), about 47.68 GiB, above the 2048 MiB raster limit") in err
+    assert not (tmp_path / "big").exists()
+    set_max_raster_mb(100)
+    try:  # the size said to fit does, and just above it does not
+        with pytest.raises(ValueError, match="a town of at most about 905 m fits the limit"):
+            make_town(0, size_m=910)
+        assert make_town(0, size_m=900).map.frame.shape == (1800, 1800)
+    finally:
+        set_max_raster_mb(None)

@@ -711,6 +711,10 @@ class _Layers:
         return cls(obstacle=np.zeros(shape, np.float32), **masks)
 
 
+#: bytes a town pixel takes at the builder's peak (see make_town)
+_TOWN_PEAK_BYTES = 32
+
+
 def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, style: str = "organic") -> Town:
     """Generate a synthetic town (see the module docstring for what it contains).
 
@@ -739,10 +743,16 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
     # fewer numbers changes every later step of the same seed
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x70E1, STYLES.index(style)]))
     frame = MapFrame((0.0, 0.0, float(size_m), float(size_m)), resolution)
-    from ..raster import check_raster_size
+    from ..raster import check_raster_size, max_raster_mb
 
-    # ~10 uint8 masks, the float32 obstacle, ground and terrain, and the 6-class map at the peak
-    check_raster_size(frame.shape, 1, 32.0, what=f"{size_m:g} m synthetic town at {resolution:g} m/px")
+    # ~10 uint8 masks, the float32 obstacle, ground and terrain, and the 6-class map at the peak: counted as that
+    # many one-byte layers, and said so ("x 1 layer(s), about 47.68 GiB" of a 20 km town explained nothing)
+    largest_m = resolution * math.sqrt(max_raster_mb() * 2 ** 20 / _TOWN_PEAK_BYTES)
+    check_raster_size(frame.shape, _TOWN_PEAK_BYTES, 1.0,
+                      what=f"{size_m:g} m synthetic town at {resolution:g} m/px (its builder holds "
+                           f"{_TOWN_PEAK_BYTES} bytes a pixel at its peak, counted as that many one-byte layers: "
+                           f"masks, height fields, the class map; a town of at most about {largest_m:.0f} m fits "
+                           f"the limit)")
     cvs = _Canvas(frame)
     net = _road_network(rng, size_m, style)
     roundabouts = _roundabouts(rng, net, style)
