@@ -273,3 +273,25 @@ def test_a_town_too_large_says_what_is_counted_and_what_fits(capsys, tmp_path):
         assert make_town(0, size_m=900).map.frame.shape == (1800, 1800)
     finally:
         set_max_raster_mb(None)
+
+
+# --- eval-compare --split: the CPU column is the run's, and says so -------------------------------------------
+def test_eval_compare_of_a_split_marks_the_cpu_column_as_the_runs(tmp_path, capsys):
+    """probe20: `eval-compare --split night` set the run's overall CPU ms/query beside the split's numbers (a
+    split of 0 samples too), as if it were the split's."""
+    from bevclassic.cli import main
+    from test_cli import PLANTED_SET
+    from test_pipeline import make_planted_dataset
+
+    make_planted_dataset(tmp_path / "d", n=3, seed=2)
+    run = tmp_path / "r"
+    assert main(["eval", str(tmp_path / "d"), "--out", str(run), "-q", "--no-plots", *PLANTED_SET]) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["splits"]["night"]["n"] < 3 and metrics["timing"]["mean_cpu_ms"] is not None
+    mark = "CPU ms/query is each run's overall mean, not the night split's (metrics.json times the whole run only)"
+    capsys.readouterr()
+    assert main(["eval-compare", str(run), "--split", "night", "--out", str(tmp_path / "t.md")]) == 0
+    assert f"note: {mark}" in capsys.readouterr().err
+    assert f"Note: {mark}" in (tmp_path / "t.md").read_text()
+    assert main(["eval-compare", str(run)]) == 0  # overall: the column is the split's own, no note
+    assert "CPU ms/query is" not in capsys.readouterr().err
