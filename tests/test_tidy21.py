@@ -295,3 +295,94 @@ def test_eval_compare_of_a_split_marks_the_cpu_column_as_the_runs(tmp_path, caps
     assert f"Note: {mark}" in (tmp_path / "t.md").read_text()
     assert main(["eval-compare", str(run)]) == 0  # overall: the column is the split's own, no note
     assert "CPU ms/query is" not in capsys.readouterr().err
+
+
+# --- Lanelet2: streamed (iterparse), the same records, a fraction of the memory -------------------------------
+def _tree_records(path):
+    """The nodes, ways and relations a whole ElementTree gives (what read_lanelet2 read before streaming)."""
+    import xml.etree.ElementTree as ET
+
+    from bevclassic.vector.lanelet2 import _deleted
+
+    root = ET.parse(path).getroot()
+    live = [e for e in root.iter() if e.tag in ("node", "way", "relation") and not _deleted(e)]
+    nodes = ([n.get("id") for n in live if n.tag == "node"], [float(n.get("lat")) for n in live if n.tag == "node"],
+             [float(n.get("lon")) for n in live if n.tag == "node"])
+    ways = {w.get("id"): ({t.get("k"): t.get("v") for t in w.findall("tag")}, [nd.get("ref") for nd in w.findall("nd")])
+            for w in live if w.tag == "way"}
+    relations = [(r.get("id"), {t.get("k"): t.get("v") for t in r.findall("tag")},
+                  [(m.get("role"), m.get("ref"), m.get("type")) for m in r.findall("member")])
+                 for r in live if r.tag == "relation"]
+    deleted = sum(1 for e in root.iter() if e.tag in ("node", "way", "relation") and _deleted(e))
+    return nodes, ways, relations, deleted
+
+
+def test_lanelet2_streamed_records_equal_the_whole_tree_on_the_karlsruhe_map():
+    """The reader built the whole ElementTree (about 10x the file); it now streams the file into records. On the
+    real Karlsruhe map they are those of the whole tree, element for element (and the VectorMap read from them
+    is byte-identical to the one before the change: eval/results/tidy21_notes.md)."""
+    from bevclassic.vector.lanelet2 import _read_elements, read_lanelet2
+    from conftest import real_data
+
+    path = real_data("lanelet2-karlsruhe", "mapping_example.osm")
+    streamed = _read_elements(path)
+    assert streamed == _tree_records(path)
+    assert len(streamed[0][0]) > 2000 and len(streamed[1]) > 1000 and len(streamed[2]) > 400
+    vm = read_lanelet2(path)
+    assert {f.cls for f in vm.features} >= {"drivable_area", "ped_crossing", "stop_line", "divider"}
+
+
+def _write_lanelets(path, n_lanes: int, points: int) -> None:
+    """Straight road lanelets side by side near Karlsruhe, each bound a `line_thin` of ``points`` nodes."""
+    with open(path, "w") as f:
+        f.write("<?xml version='1.0' encoding='UTF-8'?>\n<osm version='0.6' generator='tidy21'>\n")
+        nid, bounds = 1, []
+        for k in range(n_lanes):
+            pair = []
+            for side in (0, 1):
+                refs = list(range(nid, nid + points))
+                f.writelines(f"  <node id='{r}' visible='true' version='1' lat='{49.0 + (k * 3.5 + side * 3) * 9e-6:.9f}'"
+                             f" lon='{8.4 + j * 1.37e-5:.9f}' />\n" for j, r in enumerate(refs))
+                nid += points
+                pair.append(refs)
+            bounds.append(pair)
+        for k, pair in enumerate(bounds):
+            for side, refs in enumerate(pair):
+                f.write(f"  <way id='{10 ** 7 + 2 * k + side}' version='1'>\n")
+                f.writelines(f"    <nd ref='{r}' />\n" for r in refs)
+                f.write("    <tag k='type' v='line_thin' />\n    <tag k='subtype' v='dashed' />\n  </way>\n")
+            f.write(f"  <relation id='{2 * 10 ** 7 + k}' version='1'>\n"
+                    f"    <member type='way' ref='{10 ** 7 + 2 * k}' role='left' />\n"
+                    f"    <member type='way' ref='{10 ** 7 + 2 * k + 1}' role='right' />\n"
+                    "    <tag k='type' v='lanelet' />\n    <tag k='subtype' v='road' />\n  </relation>\n")
+        f.write("</osm>\n")
+
+
+def test_lanelet2_reading_a_large_file_takes_a_fraction_of_a_whole_tree(tmp_path):
+    """Peak memory of read_lanelet2 on a 15 MB map, against ElementTree.parse of it alone (what the reader did
+    first): measured in fresh processes, after the imports."""
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    path = tmp_path / "big.osm"
+    _write_lanelets(path, 150, 450)
+    assert path.stat().st_size > 14e6
+    probe = ("import resource, sys, xml.etree.ElementTree as ET\n"
+             "from bevclassic.vector.lanelet2 import read_lanelet2\n"
+             "rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+             "base = rss()\n"
+             "out = len(read_lanelet2(sys.argv[1]).features) if sys.argv[2] == 'read' else ET.parse(sys.argv[1])\n"
+             "print(rss() - base, out if sys.argv[2] == 'read' else 0)\n")
+
+    def grew(how: str) -> tuple[int, int]:
+        done = subprocess.run([sys.executable, "-c", probe, str(path), how], capture_output=True, text=True,
+                              cwd=REPO, check=True, env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
+        kb, features = done.stdout.split()
+        return int(kb), int(features)
+
+    tree_kb, _ = grew("tree")
+    read_kb, features = grew("read")
+    assert features == 450  # 150 road areas and 300 dashed dividers
+    assert read_kb < 0.5 * tree_kb, (read_kb, tree_kb)

@@ -1,9 +1,10 @@
-"""The size limit of a map file that is parsed whole (the JSON maps and Lanelet2's XML).
+"""The size limit of a map file that is parsed whole (the JSON maps) or whose records are all kept (Lanelet2's XML).
 
 Parsed whole, such a file takes about ten times its size in memory (Python objects for every
-coordinate; measured: a 43 MB polygon JSON grew the process by 375 MB, a 20 MB OSM XML by 200 MB),
-so a file of gigabytes would exhaust the machine before any error could be said. OpenStreetMap
-files are streamed by libosmium and not limited here.
+coordinate; measured: a 43 MB polygon JSON grew the process by 375 MB); Lanelet2's XML is streamed, but
+its nodes, ways and relations are kept as records, about five times its size (a 44 MB file peaked at
+255 MB, 705 MB as a whole ElementTree). A file of gigabytes would exhaust the machine before any error
+could be said. OpenStreetMap files are streamed by libosmium and not limited here.
 """
 from __future__ import annotations
 

@@ -63,29 +63,9 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         raise InputError("map file not found", file=path)
     from ._file_limit import check_map_file_size
 
-    check_map_file_size(path)  # ElementTree holds the whole file, ~10x its size
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as e:
-        raise InputError(f"malformed OSM XML ({e})", file=path, line=e.position[0]) from None
-    ids, lats, lons = [], [], []
-    deleted = 0
-    for n in root.iter("node"):
-        if _deleted(n):
-            deleted += 1
-            continue
-        nid = n.get("id")
-        for field in ("id", "lat", "lon"):
-            v = n.get(field)
-            if v is None:
-                raise InputError(f"node needs id, lat and lon; {field} missing", file=path,
-                                 line=_line_of(path, "node", nid), key=f"node {nid}.{field}" if nid else "node")
-            if field != "id" and not _is_float(v):  # "49,0034" (a decimal comma), "" or "abc"
-                raise InputError(f"{field} must be a number of degrees, got {v!r:.40}", file=path,
-                                 line=_line_of(path, "node", nid), key=f"node {nid}.{field}")
-        ids.append(nid)
-        lats.append(float(n.get("lat")))
-        lons.append(float(n.get("lon")))
+    check_map_file_size(path)
+    nodes, ways, relations, deleted = _read_elements(path)
+    ids, lats, lons = nodes
     if not ids:
         raise InputError("no nodes in the file", file=path, key="node")
     lats_a, lons_a = np.array(lats), np.array(lons)
@@ -95,17 +75,10 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         field, v = ("lat", lats[bad]) if not abs(lats[bad]) <= 90 else ("lon", lons[bad])
         raise InputError(f"node {'latitude' if field == 'lat' else 'longitude'} out of range, got {v}", file=path,
                          line=_line_of(path, "node", ids[bad]), key=f"node {ids[bad]}.{field}")
-    ways: dict[str, tuple[dict, list[str]]] = {}
-    for w in root.iter("way"):
-        if _deleted(w):
-            deleted += 1
-            continue
-        tags = {t.get("k"): t.get("v") for t in w.findall("tag")}
-        ways[w.get("id")] = (tags, [nd.get("ref") for nd in w.findall("nd")])
     if not isinstance(projection, Projection):
         # the zone from the nodes of what may be drawn: one stray node (JOSM's 0, 0; a node no way uses)
         # moved the map into another UTM zone, off Lanelet2's frame, its lengths scaled
-        used = _mapped_nodes(root, ways)
+        used = _mapped_nodes(relations, ways)
         at = np.fromiter((i in used for i in ids), bool, len(ids))
         at = at if at.any() else np.ones(len(ids), bool)
         proj = projection_for(lats_a[at], lons_a[at], kind=projection)
@@ -132,14 +105,9 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
     def skip(what: str):
         skipped[what] = skipped.get(what, 0) + 1
 
-    for rel in root.iter("relation"):
-        if _deleted(rel):
-            deleted += 1
-            continue
-        tags = {t.get("k"): t.get("v") for t in rel.findall("tag")}
+    for rel_id, tags, members in relations:
         rtype, sub = tags.get("type"), tags.get("subtype")
-        rid = f"relation {rel.get('id')}"
-        members = [(m.get("role"), m.get("ref"), m.get("type")) for m in rel.findall("member")]
+        rid = f"relation {rel_id}"
         if rtype == "lanelet":
             roles = {role: ref for role, ref, _ in members if role in ("left", "right")}
             if set(roles) != {"left", "right"}:
@@ -201,19 +169,74 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
     if deleted:
         skipped["elements deleted in the editor (action=delete / visible=false)"] = deleted
     notes = tuple(f"skipped {n} {k}" for k, n in sorted(skipped.items()))
-    return VectorMap(tuple(features), frame=f"lanelet2:{proj.name}", projection=proj, source=src, repairs=tuple(repairs), notes=notes,
-                     lanes=tuple(lanes))
+    return VectorMap(tuple(features), frame=f"lanelet2:{proj.name}", projection=proj, source=src,
+                     repairs=tuple(repairs), notes=notes, lanes=tuple(lanes))
 
 
-def _mapped_nodes(root, ways: dict[str, tuple[dict, list[str]]]) -> set[str]:
+#: what :func:`_read_elements` keeps of the file: (ids, lats, lons) of the nodes as text and floats, each way's
+#: (tags, node refs) by id, each relation's (id, tags, [(role, ref, type)]), in file order
+_Nodes = tuple[list[str], list[float], list[float]]
+_Ways = dict[str, tuple[dict, list[str]]]
+_Relations = list[tuple[str, dict, list[tuple[str, str, str]]]]
+
+
+def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
+    """The nodes, ways and relations of an OSM XML file, streamed (``iterparse``), and the count of elements
+    an editor deleted (left out).
+
+    Each element is read into plain records when it ends and then dropped: the whole ElementTree took about
+    10 times the file's size (a 44 MB map peaked at 705 MB), these records a fraction of it.
+    """
+    ids, lats, lons = [], [], []
+    ways: _Ways = {}
+    relations: _Relations = []
+    deleted = 0
+    root = None
+    try:
+        for event, el in ET.iterparse(path, events=("start", "end")):
+            if event == "start":
+                root = el if root is None else root
+                continue
+            if el.tag not in ("node", "way", "relation"):
+                continue
+            if _deleted(el):
+                deleted += 1
+            elif el.tag == "node":
+                nid = el.get("id")
+                for field in ("id", "lat", "lon"):
+                    v = el.get(field)
+                    if v is None:
+                        raise InputError(f"node needs id, lat and lon; {field} missing", file=path,
+                                         line=_line_of(path, "node", nid),
+                                         key=f"node {nid}.{field}" if nid else "node")
+                    if field != "id" and not _is_float(v):  # "49,0034" (a decimal comma), "" or "abc"
+                        raise InputError(f"{field} must be a number of degrees, got {v!r:.40}", file=path,
+                                         line=_line_of(path, "node", nid), key=f"node {nid}.{field}")
+                ids.append(nid)
+                lats.append(float(el.get("lat")))
+                lons.append(float(el.get("lon")))
+            elif el.tag == "way":
+                ways[el.get("id")] = ({t.get("k"): t.get("v") for t in el.findall("tag")},
+                                      [nd.get("ref") for nd in el.findall("nd")])
+            else:
+                relations.append((el.get("id"), {t.get("k"): t.get("v") for t in el.findall("tag")},
+                                  [(m.get("role"), m.get("ref"), m.get("type")) for m in el.findall("member")]))
+            el.clear()
+            if root is not None:
+                root.clear()  # the finished elements the root still lists
+    except ET.ParseError as e:
+        raise InputError(f"malformed OSM XML ({e})", file=path, line=e.position[0]) from None
+    return (ids, lats, lons), ways, relations, deleted
+
+
+def _mapped_nodes(relations: _Relations, ways: _Ways) -> set[str]:
     """Ids of the nodes of the ways a lanelet or a multipolygon uses, and of the typed linestrings
     (stop lines, dividers, zebras) that are drawn."""
     wids = {wid for wid, (tags, _) in ways.items()
             if tags.get("type") in ("stop_line", "zebra_marking", *_DIVIDER_WIDTH)}
-    for rel in root.iter("relation"):
-        rtype = next((t.get("v") for t in rel.findall("tag") if t.get("k") == "type"), None)
-        if rtype in ("lanelet", "multipolygon") and not _deleted(rel):
-            wids.update(m.get("ref") for m in rel.findall("member") if m.get("type", "way") == "way")
+    for _, tags, members in relations:
+        if tags.get("type") in ("lanelet", "multipolygon"):
+            wids.update(ref for _, ref, kind in members if (kind or "way") == "way")
     return {r for wid in wids if wid in ways for r in ways[wid][1]}
 
 
