@@ -341,8 +341,9 @@ def _write_lanelets(path, n_lanes: int, points: int) -> None:
             pair = []
             for side in (0, 1):
                 refs = list(range(nid, nid + points))
-                f.writelines(f"  <node id='{r}' visible='true' version='1' lat='{49.0 + (k * 3.5 + side * 3) * 9e-6:.9f}'"
-                             f" lon='{8.4 + j * 1.37e-5:.9f}' />\n" for j, r in enumerate(refs))
+                lat = 49.0 + (k * 3.5 + side * 3) * 9e-6
+                f.writelines(f"  <node id='{r}' visible='true' version='1' lat='{lat:.9f}' lon='{8.4 + j * 1.37e-5:.9f}' />\n"
+                             for j, r in enumerate(refs))
                 nid += points
                 pair.append(refs)
             bounds.append(pair)
