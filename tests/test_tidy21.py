@@ -342,7 +342,7 @@ def _write_lanelets(path, n_lanes: int, points: int) -> None:
             for side in (0, 1):
                 refs = list(range(nid, nid + points))
                 lat = 49.0 + (k * 3.5 + side * 3) * 9e-6
-                f.writelines(f"  <node id='{r}' visible='true' version='1' lat='{lat:.9f}' lon='{8.4 + j * 1.37e-5:.9f}' />\n"
+                f.writelines(f"  <node id='{r}' version='1' lat='{lat:.9f}' lon='{8.4 + j * 1.37e-5:.9f}' />\n"
                              for j, r in enumerate(refs))
                 nid += points
                 pair.append(refs)
