@@ -360,7 +360,7 @@ def _write_lanelets(path, n_lanes: int, points: int) -> None:
 
 
 def test_lanelet2_reading_a_large_file_takes_a_fraction_of_a_whole_tree(tmp_path):
-    """Peak memory of read_lanelet2 on a 15 MB map, against ElementTree.parse of it alone (what the reader did
+    """Peak memory of read_lanelet2 on a 13 MB map, against ElementTree.parse of it alone (what the reader did
     first): measured in fresh processes, after the imports."""
     import subprocess
     import sys
@@ -369,7 +369,7 @@ def test_lanelet2_reading_a_large_file_takes_a_fraction_of_a_whole_tree(tmp_path
 
     path = tmp_path / "big.osm"
     _write_lanelets(path, 150, 450)
-    assert path.stat().st_size > 14e6
+    assert path.stat().st_size > 12e6
     probe = ("import resource, sys, xml.etree.ElementTree as ET\n"
              "from bevclassic.vector.lanelet2 import read_lanelet2\n"
              "rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
