@@ -388,3 +388,45 @@ def test_lanelet2_reading_a_large_file_takes_a_fraction_of_a_whole_tree(tmp_path
     read_kb, features = grew("read")
     assert features == 450  # 150 road areas and 300 dashed dividers
     assert read_kb < 0.75 * tree_kb, (read_kb, tree_kb)  # measured: 0.54 (the whole-tree reader: 1.44)
+
+
+# --- GeoJSON in degrees: a position that is no (lon, lat) pair is named, with the (lat, lon) hint -----------
+def _degrees_file(path, positions_by_feature):
+    feats = [{"type": "Feature", "properties": {"layer": "divider", "width_m": 0.2},
+              "geometry": {"type": "LineString", "coordinates": pts}} for pts in positions_by_feature]
+    crs = {"type": "name", "properties": {"name": "EPSG:4326"}}
+    path.write_text(json.dumps({"type": "FeatureCollection", "crs": crs, "features": feats}))
+    return path
+
+
+@pytest.mark.parametrize("bad, said", [
+    # Singapore written (lat, lon): the second value is no latitude, the pair swapped would be one
+    ([[1.2905, 103.8520], [1.2906, 103.8521]],
+     "position [1.2905, 103.852] is not (longitude, latitude) degrees: its latitude 103.852 is outside +-90; written "
+     "(latitude, longitude)? GeoJSON positions are (longitude, latitude)"),
+    ([[103.8520, 1.2905], [200.0, 1.2906]],
+     "position [200, 1.2906] is not (longitude, latitude) degrees: its longitude 200 is outside +-180"),
+])
+def test_geojson_degrees_out_of_range_name_the_feature_and_position(tmp_path, bad, said):
+    """probe19: a GeoJSON under EPSG:4326 written (lat, lon) was "coordinates are not longitude/latitude degrees
+    (outside +-180 / +-90)", naming neither the feature nor the position, nor the likely swap."""
+    from bevclassic.errors import InputError
+    from bevclassic.vector.geojson import read_geojson
+
+    good = [[103.8520, 1.2905], [103.8530, 1.2905]]
+    path = _degrees_file(tmp_path / "m.geojson", [good, bad])
+    with pytest.raises(InputError) as e:
+        read_geojson(path)
+    k = 0 if bad[0][1] > 90 else 1
+    assert e.value.file == str(path) and e.value.key == f"features[1].geometry.coordinates[{k}]"
+    assert str(e.value).endswith(said) and ("(latitude, longitude)?" in said) == (k == 0)
+
+
+def test_geojson_degrees_valid_both_ways_are_read_as_given(tmp_path):
+    """Karlsruhe written (lat, lon) is (49.0, 8.4), a valid (lon, lat) pair too: nothing tells them apart (the
+    docstring says so); it is read as given, in another UTM zone, and not refused."""
+    from bevclassic.vector.geojson import read_geojson
+
+    right = read_geojson(_degrees_file(tmp_path / "r.geojson", [[[8.4, 49.0], [8.4001, 49.0]]]))
+    swapped = read_geojson(_degrees_file(tmp_path / "s.geojson", [[[49.0, 8.4], [49.0, 8.4001]]]))
+    assert "utm32N" in right.frame and "utm39N" in swapped.frame

@@ -291,7 +291,7 @@ def test_geojson_in_wgs84_is_projected_to_metres(tmp_path):
         sides = sorted(np.round(np.linalg.norm(np.diff(ext, axis=0), axis=1), 1))
         assert sides[0] == pytest.approx(73.2, abs=0.2) and sides[-1] == pytest.approx(111.2, abs=0.2)
         assert ":utm32N-(" in vm.frame
-    with pytest.raises(InputError, match="not longitude/latitude"):
+    with pytest.raises(InputError, match=r"position \[500, 0\] is not \(longitude, latitude\) degrees"):
         (tmp_path / "m.geojson").write_text(json.dumps({"type": "Polygon", "coordinates": [
             [[0, 0], [500, 0], [500, 500], [0, 0]]]}))
         read_vector_map(tmp_path / "m.geojson", "geojson", default_class="walkway", wgs84=True)

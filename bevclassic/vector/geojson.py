@@ -23,6 +23,14 @@ spanning at most 5 units). Degrees are projected with :mod:`bevclassic.geodesy` 
 the map centre minus a whole-km offset; frame ``geojson:<stem>:utm32N-(...)``) and the
 decision is listed in :attr:`VectorMap.notes`. Lines may carry ``width_m`` and
 ``dashed`` properties.
+
+Positions in degrees are (longitude, latitude), as RFC 7946 says (EPSG:4326 itself orders them
+latitude first, and some files follow it). A position whose first value is outside +-180 or whose
+second is outside +-90 is an error naming the file and the position's key (``features[3].geometry.
+coordinates[0][2]``), with a hint where the swapped pair would fit. Where every pair is valid both
+ways (both values within +-90, as anywhere between 90 W and 90 E at latitudes under 90), nothing in the
+file tells the orders apart: a file written (lat, lon) there is read as a mirrored map (across the
+line lat = lon), in another place, and is not detected.
 """
 from __future__ import annotations
 
@@ -203,24 +211,39 @@ def _collections_opened(items, path: Path) -> list:
     return out
 
 
-def _all_points(items) -> list:
-    """The [x, y] positions of the features' geometries, those of numbers only (a bad one is named when
-    projected, or by the polygon and line checks of :mod:`.model` in a file of metres)."""
-    pts = []
-
-    def collect(c):
+def _positions(items):
+    """(key, [x, y]) of each position of the features' geometries, in file order, those of numbers only (a bad
+    one is named when projected, or by the polygon and line checks of :mod:`.model` in a file of metres)."""
+    def walk(c, key):
         if c and not isinstance(c[0], list):
             if len(c) >= 2 and all(finite_number(v) for v in c[:2]):
-                pts.append(c[:2])
+                yield key, c[:2]
         else:
-            for x in c:
+            for i, x in enumerate(c):
                 if isinstance(x, list):
-                    collect(x)
-    for _, feat, *_ in items:
+                    yield from walk(x, f"{key}[{i}]")
+    for _, feat, gkey, *_ in items:
         g = feat.get("geometry") if isinstance(feat, Mapping) else None
         if isinstance(g, Mapping) and isinstance(g.get("coordinates"), list):
-            collect(g["coordinates"])
-    return pts
+            yield from walk(g["coordinates"], _at(gkey, "coordinates"))
+
+
+def _all_points(items) -> list:
+    """The [x, y] positions of :func:`_positions`."""
+    return [p for _, p in _positions(items)]
+
+
+def _not_lonlat(items, path) -> InputError | None:
+    """The error of the first position that is no (longitude, latitude) pair, naming its feature and key."""
+    for key, (x, y) in _positions(items):
+        if abs(x) <= 180 and abs(y) <= 90:
+            continue
+        what, v, lim = ("longitude", x, 180) if abs(x) > 180 else ("latitude", y, 90)
+        hint = ("; written (latitude, longitude)? GeoJSON positions are (longitude, latitude)"
+                if abs(x) <= 90 and abs(y) <= 180 else "")
+        return InputError(f"position [{x:g}, {y:g}] is not (longitude, latitude) degrees: its {what} {v:g} is "
+                          f"outside +-{lim}{hint}", file=path, key=key)
+    return None
 
 
 def _crs_name(d) -> str | None:
@@ -289,7 +312,11 @@ def _projector(d, items, path, wgs84):
     if not len(a):
         raise InputError("no coordinates to project", file=path)
     if not np.isfinite(a).all() or np.abs(a[:, 0]).max() > 180 or np.abs(a[:, 1]).max() > 90:
-        raise InputError("coordinates are not longitude/latitude degrees (outside +-180 / +-90)", file=path)
+        # the position and its feature, and a (lat, lon) order where the swap fits (Web Mercator's inverse is
+        # always in range: a problem there is the file's metres, said without a position)
+        problem = _not_lonlat(items, path) if pre is None else None
+        raise problem or InputError("coordinates are not longitude/latitude degrees (outside +-180 / +-90)",
+                                    file=path)
     proj = projection_for(a[:, 1], a[:, 0])
     # one vectorized pyproj call for every point of the file, looked up per vertex
     table = dict(zip(map(tuple, np.asarray(pts, float)[:, :2].tolist()), proj.forward(a[:, 1], a[:, 0]).tolist()))
