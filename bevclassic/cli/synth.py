@@ -66,7 +66,8 @@ def add_arguments(p):
                    help="perception corruption of the queries: clean, noisy (default), hard, or a JSON "
                         'file of CorruptionLevel fields, e.g. {"base": "noisy", "marking_drop": 0.5}')
     p.add_argument("--frames", type=positive_int, default=1,
-                   help="frames per sample; K > 1 adds K-1 history frames 5 m apart (default 1)")
+                   help="frames per sample; K > 1 adds K-1 history frames 5 m apart, and with --sensors lidar one "
+                        "sweep at each (sensors.lidar_history) (default 1)")
     p.add_argument("--style", choices=("organic", "grid"), default="organic",
                    help="irregular town or regular Manhattan grid (default organic)")
     p.add_argument("--town-size", type=float, default=1000.0, metavar="M",
