@@ -430,3 +430,23 @@ def test_geojson_degrees_valid_both_ways_are_read_as_given(tmp_path):
     right = read_geojson(_degrees_file(tmp_path / "r.geojson", [[[8.4, 49.0], [8.4001, 49.0]]]))
     swapped = read_geojson(_degrees_file(tmp_path / "s.geojson", [[[49.0, 8.4], [49.0, 8.4001]]]))
     assert "utm32N" in right.frame and "utm39N" in swapped.frame
+
+
+# --- synth --seed: bounded before the town is built ------------------------------------------------------
+def test_synth_seed_beyond_64_bits_is_refused_before_any_work(tmp_path, capsys, small_town):
+    """probe17: `synth --seed 10**250` built the town, then failed "could not write .../queries/synth1000...0_00000.png"
+    (a file name too long): a usage error now, and the library says it too; 2**64 - 1 writes."""
+    from bevclassic.cli import main
+    from bevclassic.synth import write_dataset
+
+    out = tmp_path / "d"
+    with pytest.raises(SystemExit) as e:
+        main(["synth", "--out", str(out), "--seed", str(10 ** 250), "--samples", "1", "--town-size", "500"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "argument --seed: expected a seed in 0..18446744073709551615" in err
+    assert not out.exists()
+    with pytest.raises(ValueError, match="seed must be an integer in 0..18446744073709551615"):
+        write_dataset(out, seed=2 ** 64, samples=1, town=small_town)
+    assert not out.exists()
+    write_dataset(out, seed=2 ** 64 - 1, samples=1, frames=2, town=small_town)
+    assert (out / "queries" / "synth18446744073709551615_00000_h0_valid.png").is_file()

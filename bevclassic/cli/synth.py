@@ -5,7 +5,13 @@ import argparse
 import sys
 import time
 
-from . import add_verbosity, non_negative_int, positive_int
+from . import add_verbosity, positive_int, whole_number
+
+
+def _seed(text: str) -> int:
+    from ..synth.dataset import MAX_SEED
+
+    return whole_number(text, f"a seed in 0..{MAX_SEED} (2**64 - 1)", lo=0, hi=MAX_SEED)
 
 
 def _sensors(text: str) -> tuple[str, ...]:
@@ -60,7 +66,7 @@ def _level(text: str):
 
 def add_arguments(p):
     p.add_argument("--out", required=True, help="dataset folder to write")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="town and sample seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="town and sample seed, 0 .. 2**64 - 1 (default 0)")
     p.add_argument("--samples", type=positive_int, default=100, help="number of samples (default 100)")
     p.add_argument("--level", type=_level, default="noisy", metavar="LEVEL",
                    help="perception corruption of the queries: clean, noisy (default), hard, or a JSON "

@@ -47,11 +47,14 @@ from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context
 from .poses import OdometryNoise, odometry_rel_poses, sample_drive_pose, trajectory_back
 from .town import STYLES, Town, make_town
 
-__all__ = ["write_dataset", "SynthSummary", "NIGHT_PROB", "RAIN_PROB", "SENSORS"]
+__all__ = ["write_dataset", "SynthSummary", "NIGHT_PROB", "RAIN_PROB", "SENSORS", "MAX_SEED"]
 
 NIGHT_PROB = 0.2
 RAIN_PROB = 0.2
 SENSORS = ("lidar", "camera")
+#: the largest seed: its sample ids name files (``queries/synth<seed>_00000_h0_valid.png``), and a seed of 250
+#: digits failed after the town was built, "could not write ..." (ENAMETOOLONG)
+MAX_SEED = 2 ** 64 - 1
 
 # sub-streams of sample_rng(seed, i, stream=...)
 # (the history sweeps have their own, so a dataset's current sweeps and cameras are those of frames=1)
@@ -143,6 +146,8 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
     -------
     SynthSummary
     """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"seed must be an integer in 0..{MAX_SEED} (2**64 - 1), got {seed!r:.40}")
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
