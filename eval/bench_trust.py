@@ -61,8 +61,12 @@ SETS = {
     "synthetic noisy, 4 frames, 160 (184-187)": ("synth", "noisy", (184, 185, 186, 187), 40, "fast", 4),
     "synthetic hard, 4 frames, 160 (188-191)": ("synth", "hard", (188, 189, 190, 191), 40, "fast", 4),
     "synthetic noisy, 8 frames, 120 (192-194)": ("synth", "noisy", (192, 193, 194), 40, "fast", 8),
-    "lidar (simulated) noisy, 120 (195-198)": ("synth-lidar", "noisy", (195, 196, 197, 198), 30, "lidar"),
-    "fusion (simulated) noisy, 40 (205, 206)": ("synth-fusion", "noisy", (205, 206), 20, "fusion"),
+    # (lidar and fusion: half their answers lie between p 0.05 and 0.95, so 120 queries leave the ECE about
+    # +-0.04 of sampling noise: two sets of 120 lidar queries gave 0.080 and 0.078, both together 0.040)
+    "lidar (simulated) noisy, 240 (195-198, 207-210)": ("synth-lidar", "noisy",
+                                                        (195, 196, 197, 198, 207, 208, 209, 210), 30, "lidar"),
+    "fusion (simulated) noisy, 120 (205, 206, 211-214)": ("synth-fusion", "noisy", (205, 206, 211, 212, 213, 214), 20,
+                                                          "fusion"),
 }
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 
