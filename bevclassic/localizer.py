@@ -178,6 +178,9 @@ class LocalizationResult:
     query : BEVRaster or None
         The (fused) query that was localized, for pictures.
     frames_used : int
+        Frames fused into the query: the current one and the history frames that could reach it
+        (:meth:`Localizer.fuse_history`); 1 for a BEV built from sensors, which fuses no history query
+        rasters.
     p_2m : float in [0, 1]
         Calibrated probability that ``pose`` (or, when not ok, the best pose found) is
         within 2 m of the truth; 0 when no pose exists.
@@ -321,13 +324,14 @@ class Localizer:
         """Fuse the ``frames - 1`` most recent history frames (oldest first) into ``current``.
 
         Returns the fused raster and the frames it fused: ``current`` and those of the recent history
-        frames whose observed area can overlap it (one that cannot adds nothing to it, and counting it
-        would report a fusion that did not happen).
+        frames whose observed area can reach its canvas (one that cannot adds nothing to it, and counting
+        it would report a fusion that did not happen). When none can, the raster is ``current`` itself,
+        as with ``frames`` 1.
         """
         from .segmentation.query import accumulate_frames
 
         n = self.config.frames - 1
-        recent = [f for f in list(history)[-n:] if observed_boxes_overlap(current, *f)] if n > 0 else []
+        recent = [f for f in list(history)[-n:] if reaches_canvas(current, *f)] if n > 0 else []
         if not recent:
             return current, 1
         return accumulate_frames(current, recent, fuse=self.config.fuse), 1 + len(recent)
@@ -447,26 +451,25 @@ class Localizer:
         return index, index_s, time.perf_counter() - tp
 
 
-def observed_boxes_overlap(current: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> bool:
+def reaches_canvas(current: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> bool:
     """Whether the bounding box of ``earlier``'s observed pixels, placed by ``rel_pose`` (its ego frame in
-    ``current``'s), overlaps that of ``current``'s: False when the earlier frame cannot add evidence."""
+    ``current``'s), overlaps ``current``'s canvas: False when the earlier frame cannot add evidence to it.
+    The canvas, not what ``current`` observed: fusion fills the pixels the current frame missed too."""
     import cv2
 
     from .geometry import pixel_transform
 
-    def box(raster: BEVRaster) -> np.ndarray | None:  # corners in continuous pixels, (x = column, y = row)
-        rows, cols = np.nonzero(raster.valid)
-        if not len(rows):
-            return None
-        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
-        return np.array([[c0, r0], [c1, r0], [c1, r1], [c0, r1]], np.float64)
-
-    mine, theirs = box(current), box(earlier)
-    if mine is None or theirs is None:
+    rows, cols = np.nonzero(earlier.valid)
+    if not len(rows):
         return False
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    # corners in continuous pixels, (u = column, v = row) as EgoFrame.pixel_from_ego gives them
+    theirs = np.array([[c0, r0], [c1, r0], [c1, r1], [c0, r1]], np.float64)
+    h, w = current.frame.shape
+    canvas = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
     t = pixel_transform(current.frame.pixel_from_ego(), rel_pose, earlier.frame.pixel_from_ego())
     placed = theirs @ t[:2, :2].T + t[:2, 2]
-    area, _ = cv2.intersectConvexConvex(mine.astype(np.float32), placed.astype(np.float32))
+    area, _ = cv2.intersectConvexConvex(canvas, placed.astype(np.float32))
     return area > 0.0
 
 

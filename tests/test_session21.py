@@ -35,7 +35,7 @@ def test_a_history_frame_counts_only_where_it_can_overlap(rel, used):
         assert not np.array_equal(fused.layers, current.layers)
 
 
-def test_the_observed_boxes_decide_not_the_canvases():
+def test_the_earlier_frames_observed_box_decides_not_its_canvas():
     # the earlier frame observed only its rear 10 m; placed 60 m behind, its canvas overlaps the current
     # one but what it observed does not
     loc = _localizer(2)
@@ -45,6 +45,46 @@ def test_the_observed_boxes_decide_not_the_canvases():
     current = _frame(0)
     assert loc.fuse_history(current, [(earlier, Pose2D(-60.0, 0.0, 0.0))])[1] == 1
     assert loc.fuse_history(current, [(earlier, Pose2D(-5.0, 0.0, 0.0))])[1] == 2
+
+
+@pytest.mark.parametrize("seen_rows", [slice(0, 0), slice(0, 20)])
+def test_history_fills_what_the_current_frame_did_not_observe(seen_rows):
+    # a dropout (nothing observed now) or a current frame that saw only its front 10 m: an earlier frame
+    # 60 m behind covers the rest of the canvas, and fusion keeps it
+    from bevclassic.segmentation.query import accumulate_frames
+
+    loc = _localizer(2)
+    shape = EgoFrame.square(100.0, 0.5).shape
+    valid = np.zeros(shape, bool)
+    valid[seen_rows] = True
+    current, earlier = _frame(0, valid), _frame(1)
+    rel = Pose2D(-60.0, 0.0, 0.0)
+    fused, n = loc.fuse_history(current, [(earlier, rel)])
+    assert n == 2
+    assert fused.valid.sum() > valid.sum() + 4000
+    np.testing.assert_array_equal(fused.layers, accumulate_frames(current, [(earlier, rel)]).layers)
+
+
+@pytest.mark.parametrize("yaw, used", [(np.pi / 2, 2), (-np.pi / 2, 1)])
+def test_the_earlier_frame_is_turned_the_way_fusion_turns_it(yaw, used):
+    # the earlier frame observed only its front 10 m (ego x in [40, 50) m, rows 0-19); placed 45 m to the right
+    # of the current ego (y = -45) and turned by yaw (counter-clockwise), its strip lies across the current ego
+    # (+90 deg: facing left, y in [-5, 5]) or 40-50 m further right, off the canvas (-90 deg). A wrong sense of
+    # rotation swaps them.
+    loc = _localizer(2)
+    shape = EgoFrame.square(100.0, 0.5).shape
+    valid = np.zeros(shape, bool)
+    valid[:20, :] = True
+    earlier = _frame(1, valid)
+    current = _frame(0)
+    rel = Pose2D(0.0, -45.0, yaw)
+    fused, n = loc.fuse_history(current, [(earlier, rel)])
+    assert n == used
+    from bevclassic.segmentation.query import accumulate_frames
+
+    # what fusion itself does with the frame agrees: it adds evidence exactly when it is counted
+    added = accumulate_frames(current, [(earlier, rel)])
+    assert (not np.array_equal(added.layers, current.layers * current.valid)) == (used == 2)
 
 
 def test_frames_counts_the_most_recent_history_only():
