@@ -49,7 +49,8 @@ from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid
 
 __all__ = ["RECALL_M", "SCALE", "HEADING_DEG", "SPLITS", "P_THRESHOLDS", "ECE_BINS", "SampleScore",
-           "score_sample", "aggregate", "integrity", "reliability_bins", "coverage_precision_curve",
+           "score_sample", "aggregate", "integrity", "reliability_bins", "ece", "ece_if_calibrated",
+           "coverage_precision_curve",
            "score", "score_files", "iou"]
 
 RECALL_M: tuple[float, ...] = (1.0, 2.0, 5.0, 10.0)
@@ -207,11 +208,36 @@ def reliability_bins(p: np.ndarray, hit: np.ndarray, bins: int = ECE_BINS) -> li
     return out
 
 
-def _ece(p: np.ndarray, hit: np.ndarray) -> float | None:
+def ece(p: np.ndarray, hit: np.ndarray) -> float | None:
+    """Expected calibration error of probabilities ``p`` against outcomes ``hit`` over
+    :data:`ECE_BINS` equal-width bins, weighted by count (None without samples)."""
     if len(p) == 0:
         return None
     return float(sum(b["n"] * abs(b["mean_p"] - b["hit_rate"]) for b in reliability_bins(p, hit)
                      if b["n"]) / len(p))
+
+
+def ece_if_calibrated(p: np.ndarray, *, draws: int = 2000, seed: int = 0) -> np.ndarray:
+    """ECEs a perfectly calibrated ``p`` would show on as many samples: its sampling noise.
+
+    Each of ``draws`` replays keeps the probabilities and draws every outcome as Bernoulli(``p``), so
+    the outcomes match ``p`` exactly in expectation and any ECE left is noise. It grows with the share
+    of samples at middling probabilities and shrinks with their number: an observed ECE within these
+    values' upper tail (say their 95th percentile) cannot be told from calibrated on this many samples.
+
+    Returns
+    -------
+    (draws,) float array of the replays' ECEs (empty without samples).
+    """
+    p = np.asarray(p, float).reshape(-1)
+    if not len(p) or draws < 1:
+        return np.zeros(0)
+    idx = np.minimum((p * ECE_BINS).astype(int), ECE_BINS - 1)
+    onehot = np.zeros((len(p), ECE_BINS))
+    onehot[np.arange(len(p)), idx] = 1.0
+    # per bin, |sum of p - hits| is its count times |mean p - hit rate|: the ECE's numerator
+    hits = np.random.default_rng(seed).random((draws, len(p))) < p
+    return np.abs(p @ onehot - hits.astype(float) @ onehot).sum(axis=1) / len(p)
 
 
 def integrity(scores: Sequence[SampleScore]) -> dict:
@@ -233,7 +259,7 @@ def integrity(scores: Sequence[SampleScore]) -> dict:
                            "precision": float(hit[sel].mean()) if k else None}
     sure_wrong = sum(1 for s in scores if s.p_2m is not None and s.p_2m >= SURE_P
                      and not s.pose_error_m <= WRONG_M)
-    return {"n_with_p": int(len(p)), "ece": _ece(p, hit),
+    return {"n_with_p": int(len(p)), "ece": ece(p, hit),
             "brier": float(np.mean((p - hit) ** 2)) if len(p) else None,
             "at": at, "sure_and_wrong": int(sure_wrong), "reliability": reliability_bins(p, hit),
             "with_hypotheses": sum(1 for s in scores if s.hypotheses),

@@ -119,7 +119,9 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
     """Evaluate every dataset of a set; pooled sample scores and integrity metrics."""
     from bevclassic.dataset import Dataset, read_predictions
     from bevclassic.evaluation import evaluate
-    from bevclassic.metrics import integrity, score_sample
+    import numpy as np
+
+    from bevclassic.metrics import ece_if_calibrated, integrity, score_sample
     from bevclassic.presets import resolve
 
     kind, level, seeds, samples, preset, frames = unpack(spec)
@@ -138,11 +140,16 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
                 cpu_int.append(float((p.extra.get("stage_s") or {}).get("integrity") or 0.0))
     m = integrity(scores)
     n = len(scores)
+    # how large an ECE sampling alone gives at this n and spread of p_2m: a set's ECE above the goal may be noise
+    with_p = [s for s in scores if s.p_2m is not None]
+    noise = ece_if_calibrated(np.array([s.p_2m for s in with_p], float))
+    noise_tail = float(np.mean(noise >= m["ece"])) if len(noise) and m["ece"] is not None else None
     errs = [s.pose_error_m for s in scores]
     within = sum(1 for e in errs if e <= 2.0)
     off2 = [(s.p_2m or 0.0) for s in scores if not s.pose_error_m <= 2.0]
     return {"name": name, "preset": preset, "seeds": list(seeds), "n": n, "r2": within / max(n, 1),
             "integrity": m, "max_p_off_2m": max(off2) if off2 else None,
+            "ece_noise_p95": float(np.percentile(noise, 95)) if len(noise) else None, "ece_noise_tail": noise_tail,
             "off2_p_ge_0_5": sum(1 for p in off2 if p >= 0.5),
             "mean_hypotheses": sum(hyps) / max(len(hyps), 1),
             "cpu_ms": 1000 * sum(cpu) / max(len(cpu), 1), "integrity_ms": 1000 * sum(cpu_int) / max(len(cpu_int), 1)}
@@ -223,12 +230,17 @@ def main(argv=None) -> int:
                   f"{sorted({s['seed'] for s in m.get('sets', [])})}" for f, m in tables.items()) + ".", "",
               "Within 2 m = the written (or best) pose within 2 m of the truth. ECE over 10 equal-width bins. "
               "Coverage = share of all samples with p_2m >= t; precision = share of those within 2 m. "
-              "Sure-and-wrong = p_2m >= 0.9 and more than 10 m off.", ""]
+              "Sure-and-wrong = p_2m >= 0.9 and more than 10 m off. ECE if calibrated: the 95th percentile of the "
+              "ECEs of 2,000 replays of the set whose outcomes are drawn from its own p_2m (a calibrated p_2m on "
+              "this many samples; `metrics.ece_if_calibrated`); P(noise >= ECE): the share of those replays at "
+              "or above the set's ECE (small: the miscalibration is not sampling noise).", ""]
     pct = _common.pct
     cols = [_common.Column("set", "name"), _common.Column("preset", "preset"),
             _common.Column("seeds", lambda r: ",".join(map(str, r["seeds"]))), _common.Column("samples", "n"),
             _common.Column("within 2 m %", "r2", pct),
             _common.Column("ECE", lambda r: r["integrity"]["ece"], ".3f"),
+            _common.Column("ECE if calibrated, 95th pct", "ece_noise_p95", ".3f"),
+            _common.Column("P(noise >= ECE)", "ece_noise_tail", ".2f"),
             _common.Column("Brier", lambda r: r["integrity"]["brier"], ".3f")]
     for t in ("0.5", "0.9", "0.99"):
         cols += [_common.Column(f"cov@{t} %", lambda r, t=t: r["integrity"]["at"][t]["coverage"], pct),

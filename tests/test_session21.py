@@ -93,3 +93,29 @@ def test_frames_counts_the_most_recent_history_only():
     history = [(_frame(1), Pose2D(-5.0, 0.0, 0.0)), (_frame(2), Pose2D(400.0, 0.0, 0.0))]
     assert loc.fuse_history(current, history)[1] == 1
     assert _localizer(1).fuse_history(current, history) == (current, 1)
+
+
+def test_ece_if_calibrated_replays_the_ece_of_calibrated_outcomes():
+    from bevclassic import metrics
+
+    p = np.random.default_rng(1).random(120)
+    sims = metrics.ece_if_calibrated(p, draws=300, seed=4)
+    draws = np.random.default_rng(4).random((300, 120)) < p  # the same outcome draws, one ECE each
+    np.testing.assert_allclose(sims, [metrics.ece(p, h) for h in draws], atol=1e-12)
+    # certain probabilities have no sampling noise; no samples, no replays
+    assert not metrics.ece_if_calibrated(np.array([0.0, 1.0, 1.0])).any()
+    assert metrics.ece_if_calibrated(np.zeros(0)).size == 0
+
+
+def test_ece_if_calibrated_tells_noise_from_miscalibration():
+    from bevclassic import metrics
+
+    rng = np.random.default_rng(2)
+    p = rng.uniform(0.2, 0.8, 200)
+    sims = metrics.ece_if_calibrated(p)
+    calibrated = rng.random(200) < p
+    over = rng.random(200) < p - 0.15  # every probability 0.15 too high
+    assert metrics.ece(p, calibrated) < np.percentile(sims, 95)
+    assert metrics.ece(p, over) > np.percentile(sims, 99)
+    # more samples, less noise
+    assert np.median(metrics.ece_if_calibrated(np.tile(p, 10))) < 0.5 * np.median(sims)
