@@ -179,8 +179,9 @@ class LocalizationResult:
         The (fused) query that was localized, for pictures.
     frames_used : int
         Frames fused into the query: the current one and the history frames that could reach it
-        (:meth:`Localizer.fuse_history`); 1 for a BEV built from sensors, which fuses no history query
-        rasters.
+        (:meth:`Localizer.fuse_history`); for a BEV built from sensors, which fuses no history query
+        rasters, the lidar sweeps its segmenter accumulated (``frames_fused``: the sweep and up to the
+        segmenter's ``max_history`` of ``sensors.lidar_history``, whatever ``frames`` says).
     p_2m : float in [0, 1]
         Calibrated probability that ``pose`` (or, when not ok, the best pose found) is
         within 2 m of the truth; 0 when no pose exists.
@@ -359,9 +360,13 @@ class Localizer:
             # history frames carry query rasters, the kind of the sample's own `query`; into a BEV built from
             # sensors instead they would mix another source (synth and the AV2 builder write map-made ones:
             # frames=3 lifted a simulated lidar run from 66.7 to 100 % within 2 m, probe20)
-            fused, frames_used = self.fuse_history(
-                query, () if self._bev_from_sensors(inputs.query is not None, inputs.sensors) else history)
-            latest = query if frames_used > 1 else None
+            if self._bev_from_sensors(inputs.query is not None, inputs.sensors):
+                # such a BEV fuses no history query rasters; a lidar one accumulated its own earlier sweeps
+                fused = query
+                frames_used = self.segmenter.frames_fused(inputs) if hasattr(self.segmenter, "frames_fused") else 1
+            else:
+                fused, frames_used = self.fuse_history(query, history)
+            latest = query if fused is not query else None  # the frame of now, where history was fused into it
             if tuple(fused.classes) != tuple(window.classes):
                 fused = fused.with_classes(window.classes)
             if latest is not None and tuple(latest.classes) != tuple(window.classes):

@@ -129,4 +129,8 @@ def test_history_query_rasters_are_not_fused_into_a_bev_built_from_sensors(tmp_p
     fast = Localizer(resolve("fast", {"frames": 3})[1]).localize_sample(ds, s)
     lidar = Localizer(resolve("lidar", {"frames": 3})[1]).localize_sample(ds, s)
     assert fast.frames_used == 3
-    assert lidar.frames_used == 1
+    # the lidar BEV is the same with frames 1 and 3: no history query raster went into it; the frames it
+    # reports are its own sweeps (the sample's and its two sensors.lidar_history ones, session 21)
+    single = Localizer(resolve("lidar")[1]).localize_sample(ds, s)
+    np.testing.assert_array_equal(lidar.query.layers, single.query.layers)
+    assert lidar.frames_used == single.frames_used == 3

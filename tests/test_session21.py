@@ -119,3 +119,28 @@ def test_ece_if_calibrated_tells_noise_from_miscalibration():
     assert metrics.ece(p, over) > np.percentile(sims, 99)
     # more samples, less noise
     assert np.median(metrics.ece_if_calibrated(np.tile(p, 10))) < 0.5 * np.median(sims)
+
+
+@pytest.fixture(scope="module")
+def lidar_history_dataset(tmp_path_factory):
+    from bevclassic.synth import write_dataset
+
+    out = tmp_path_factory.mktemp("lidar3") / "d"
+    write_dataset(out, seed=3, samples=1, level="noisy", frames=3, sensors=("lidar",), town_size_m=600.0)
+    return out
+
+
+@pytest.mark.parametrize("options, used", [({}, 3), ({"max_history": 1}, 2), ({"max_history": 0}, 1)])
+def test_a_lidar_bev_counts_the_sweeps_it_accumulated(lidar_history_dataset, options, used):
+    # the lidar segmenter accumulates the sample's sensors.lidar_history itself (up to max_history, whatever
+    # `frames` says); frames_used said 1 for every such BEV, and eval that it was localized with fewer
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer, LocalizerConfig
+    from bevclassic.presets import resolve
+
+    ds = Dataset(lidar_history_dataset)
+    sample = ds.samples[0]
+    assert len(sample.sensors["lidar_history"]) == 2
+    cfg = resolve("lidar", {"segmenter": {"options": options}} if options else None)[1]
+    result = Localizer(LocalizerConfig.from_mapping(cfg)).localize_sample(ds, sample)
+    assert result.frames_used == used

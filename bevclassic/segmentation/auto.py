@@ -125,3 +125,10 @@ class AutoSegmenter:
         if name == "query":
             return inputs.query
         return self._stage(name).segment(inputs)
+
+    def frames_fused(self, inputs: SensorInput) -> int:
+        """Frames the chosen segmenter fused into the BEV (1 for the query raster: the localizer fuses
+        its history)."""
+        name = choose(inputs.query is not None, inputs.sensors)
+        stage = self._stage(name) if name not in (None, "query") else None
+        return stage.frames_fused(inputs) if hasattr(stage, "frames_fused") else 1

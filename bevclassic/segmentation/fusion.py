@@ -50,6 +50,10 @@ class FusionSegmenter:
     def segment(self, inputs: SensorInput) -> BEVRaster:
         return self.run(inputs).bev
 
+    def frames_fused(self, inputs: SensorInput) -> int:
+        """The lidar sweeps accumulated (:meth:`LidarSegmenter.frames_fused`); 1 without a lidar."""
+        return self.lidar.frames_fused(inputs) if "lidar" in (inputs.sensors or {}) else 1
+
     def run(self, inputs: SensorInput) -> FusionOutput:
         sensors = inputs.sensors or {}
         has_lidar, has_cam = "lidar" in sensors, bool(sensors.get("cameras"))

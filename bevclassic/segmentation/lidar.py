@@ -120,6 +120,12 @@ class LidarSegmenter:
         check_raster_size((ground.plane_iterations, 3), 4, 8.0, key="segmenter.options.bev.ground.plane_iterations",
                           what=f"ground-plane RANSAC of {ground.plane_iterations} iterations")
 
+    def frames_fused(self, inputs: SensorInput) -> int:
+        """Sweeps :meth:`read` accumulates for this sample: its own and up to ``max_history`` of its
+        ``sensors.lidar_history`` (the localizer reports them as the frames the BEV fused)."""
+        hist = (inputs.sensors or {}).get("lidar_history") or []
+        return 1 + min(len(hist) if isinstance(hist, list) else 0, self.config.max_history)
+
     def read(self, inputs: SensorInput) -> PointCloud:
         """The sample's sweep, with up to ``max_history`` earlier ones accumulated into its ego frame."""
         from ..lidar.accumulate import accumulate
