@@ -131,24 +131,32 @@ def _load_input(args):
     if args.T:
         from .._io import json_loads
 
-        text, where = args.T, "--T"
+        where = "--T"
         taken = "--T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only that matrix"
-        if not args.T.lstrip().startswith("["):
+
+        def parse(text: str):  # (the value, None), or (None, the JSON error)
+            try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
+                return json_loads(text), None
+            except json.JSONDecodeError as e:
+                return None, e
+            except RecursionError:
+                raise InputError(f"{where} is nested too deeply") from None
+
+        # JSON text first, whatever it starts with: an inline {"T_ego_lidar": ...} (or 1) was "no such file"
+        value, bad = parse(args.T)
+        if bad is not None and not args.T.lstrip().startswith(("[", "{")):  # no JSON text: a file's name
             if not Path(args.T).is_file():  # a mistyped file name was "not valid JSON: Expecting value"
                 looks_like_path = args.T.lower().endswith(".json") or "/" in args.T or "\\" in args.T
                 raise InputError(f"--T {args.T}: " + ("no such file" if looks_like_path else "not a JSON matrix "
                                                       "and no such file") + f"; {taken}")
             where = f"--T {args.T}"
             try:
-                text = Path(args.T).read_text(encoding="utf-8")
+                value, bad = parse(Path(args.T).read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError) as e:
                 raise InputError(f"{where}: cannot read the file ({e})") from None
-        try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
-            sensors["T_ego_lidar"] = json_loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError(f"{where} is not valid JSON ({e}); {taken}") from None
-        except RecursionError:
-            raise InputError(f"{where} is nested too deeply") from None
+        if bad is not None:
+            raise InputError(f"{where} is not valid JSON ({bad}); {taken}")
+        sensors["T_ego_lidar"] = value
         if isinstance(sensors["T_ego_lidar"], dict):  # a calibration record, {"T_ego_lidar": ...} or the like
             keys = ", ".join(list(map(str, sensors["T_ego_lidar"]))[:5]) or "none"
             raise InputError(f"{where}: holds a JSON object (keys: {keys}), not a matrix; {taken}")
