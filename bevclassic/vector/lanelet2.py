@@ -236,7 +236,8 @@ def _mapped_nodes(relations: _Relations, ways: _Ways) -> set[str]:
             if tags.get("type") in ("stop_line", "zebra_marking", *_DIVIDER_WIDTH)}
     for _, tags, members in relations:
         if tags.get("type") in ("lanelet", "multipolygon"):
-            wids.update(ref for _, ref, kind in members if (kind or "way") == "way")
+            # a member with no type attribute counts as a way; one with type="" (or node, relation) does not
+            wids.update(ref for _, ref, kind in members if kind is None or kind == "way")
     return {r for wid in wids if wid in ways for r in ways[wid][1]}
 
 
