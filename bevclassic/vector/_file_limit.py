@@ -2,9 +2,10 @@
 
 Parsed whole, such a file takes about ten times its size in memory (Python objects for every
 coordinate; measured: a 43 MB polygon JSON grew the process by 375 MB); Lanelet2's XML is streamed, but
-its nodes, ways and relations are kept as records, about five times its size (a 44 MB file peaked at
-255 MB, 705 MB as a whole ElementTree). A file of gigabytes would exhaust the machine before any error
-could be said. OpenStreetMap files are streamed by libosmium and not limited here.
+its nodes, ways and relations are kept as records, about six times its size (a 38 MB file, 400
+lanelets of two 500-node bounds, peaked at 254 MB, 34 MB of it the interpreter's; 680 MB in the old
+reader, which built the whole ElementTree). A file of gigabytes would exhaust the machine before any
+error could be said. OpenStreetMap files are streamed by libosmium and not limited here.
 """
 from __future__ import annotations
 
