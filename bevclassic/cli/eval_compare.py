@@ -62,8 +62,9 @@ def run(args) -> int:
         rows.append((name, metrics, record))
     table = compare_table(rows, split=args.split)
     notes = compare_notes(rows)
-    if args.split != "overall":  # metrics.json times the whole run only: beside a split's numbers (of 0 samples too)
-        # the CPU column read as the split's own
+    # metrics.json times the whole run only: beside a split's numbers (even of 0 samples), the CPU column was read
+    # as the split's own
+    if args.split != "overall":
         notes.append(f"CPU ms/query is each run's overall mean, not the {args.split} split's (metrics.json times "
                      f"the whole run only)")
     for text in notes:

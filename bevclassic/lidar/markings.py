@@ -131,8 +131,9 @@ def normalize_intensity(cloud: PointCloud, hgt: np.ndarray, is_ground: np.ndarra
     med = np.where(few, ring_med[np.minimum(ring_of_group, len(ring_med) - 1)], med)
     m = med[group[g]]
     sigma = 1.4826 * np.nan_to_num(mad[group[g]], nan=1.0) + 0.05 * np.nan_to_num(m, nan=1.0) + 1e-3 * inten.max()
-    with np.errstate(divide="ignore", invalid="ignore"):  # all-zero intensities (a sensor that gives none): 0 / 0,
-        z = (inten[g] - m) / sigma                          # a RuntimeWarning printed; NaN scores 0 below
+    # all-zero intensities (a sensor that gives none): 0 / 0, a RuntimeWarning printed; NaN scores 0 below
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (inten[g] - m) / sigma
     bright = inten[g] >= cfg.paint_ratio * np.nan_to_num(m, nan=np.inf)
     score[g] = np.where(np.isfinite(z) & bright, z, np.minimum(np.nan_to_num(z), 0.0))
     return score
