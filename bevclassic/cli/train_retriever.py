@@ -113,11 +113,6 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     train_sets = [Dataset(d, allow_outside=args.allow_outside_paths) for d in args.datasets]
     val = Dataset(args.val, allow_outside=args.allow_outside_paths) if args.val else None
-    from ..learned.train import max_offset_note
-
-    note = max_offset_note(train_sets, config.max_offset_m)
-    if note:
-        print(f"bevclassic train-retriever: note: {note}", file=sys.stderr)
     from .._io import first_spellings
 
     # the val scores of samples trained on read as held-out ones; a set given twice weighs double
@@ -135,6 +130,9 @@ def run(args) -> int:
 
         def progress(it, total, desc):
             return tqdm(it, total=total, desc=desc, leave=False, file=sys.stderr)
+
+    def on_note(text):
+        print(f"bevclassic train-retriever: note: {text}", file=sys.stderr)
 
     def on_epoch(rec):
         line = (f"epoch {rec['epoch']:>3}  loss {rec['loss']:.4f}  train top-1x1 {rec['train_top1']:.3f} "
@@ -161,7 +159,7 @@ def run(args) -> int:
 
     try:
         result = train(train_sets, config=config, val=val, progress=progress, on_epoch=on_epoch,
-                       checkpoint=checkpoint)
+                       checkpoint=checkpoint, on_note=on_note)
     except (KeyboardInterrupt, Terminated):
         if done["epochs"]:
             print(f"bevclassic train-retriever: stopped in epoch {done['epochs'] + 1} of {config.epochs}; the "

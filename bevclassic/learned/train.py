@@ -6,7 +6,7 @@ truth + uniform offset up to ``max_offset_m``), gives the query a random heading
 the world a random rotation by a multiple of 90 degrees / mirror (``augment``), so the
 network cannot learn where the truth sits in the window or which way is north.
 
-The library does not print: pass ``progress`` (e.g. ``tqdm``) and ``on_epoch`` to see
+The library does not print: pass ``progress`` (e.g. ``tqdm``), ``on_epoch`` and ``on_note`` to see
 what happens.
 """
 from __future__ import annotations
@@ -15,6 +15,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
@@ -32,7 +33,7 @@ torch = require("torch")
 
 from .nets import CrossAttentionRetriever, ModelConfig, count_parameters, retrieval_loss  # noqa: E402
 
-__all__ = ["TrainConfig", "TrainResult", "TrainingSet", "train", "evaluate", "MAX_OFFSET_M", "max_offset_note"]
+__all__ = ["TrainConfig", "TrainResult", "TrainingSet", "train", "evaluate", "MAX_OFFSET_M"]
 
 #: the largest ``max_offset_m``: half a 20 km window (the paper's is 200 m for 500 m windows); 1e9 trained, every
 #: random window clamped to a map corner, left the truth out and was replaced by the sample's own, without a word
@@ -52,7 +53,7 @@ class TrainConfig:
     windows_per_sample : random search windows drawn per sample and epoch
     max_offset_m : the truth's offset from the window centre, per axis (paper: 200 m), at most
         :data:`MAX_OFFSET_M`; a draw further than half its window's edge leaves the truth out and is replaced
-        by the sample's own window (:func:`max_offset_note`)
+        by the sample's own window (said by :func:`train`: :meth:`TrainingSet.max_offset_note`)
     augment : random query heading and world rotation / mirror
     seed : data order and augmentation seed
     device : torch device to train on ("cpu", "cuda", ...)
@@ -86,15 +87,18 @@ class TrainResult:
     model : CrossAttentionRetriever (eval mode)
     history : one dict per epoch: epoch, loss (mean training loss), seconds, and
         val_loss / val_top1 / val_top3x3 when a validation set was given.
+    notes : what the run did otherwise than its options say (each also passed to ``train``'s ``on_note``)
     """
 
     model: CrossAttentionRetriever
     history: list[dict]
+    notes: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True, eq=False)
 class _Item:
     sample_id: str
+    line: int | None  # of the sample in its samples.jsonl
     map_key: tuple[str, str]
     query: np.ndarray
     xy: tuple[float, float]
@@ -134,13 +138,32 @@ class TrainingSet:
                 if not SearchGrid(win, cfg.cells).contains(s.pose.xy):
                     raise DatasetError("the true pose lies outside the sample's window", file=path,
                                        line=s.line, key="pose")
-                self.items.append(_Item(s.id, key, q, (s.pose.x, s.pose.y), win, cfg.cells))
+                self.items.append(_Item(s.id, s.line, key, q, (s.pose.x, s.pose.y), win, cfg.cells))
         if not self.items:
             raise DatasetError("no sample has both 'query' and 'pose': nothing to train on",
                                file=datasets[0].root / "samples.jsonl")
 
     def __len__(self) -> int:
         return len(self.items)
+
+    def max_offset_note(self, max_offset_m: float) -> str | None:
+        """What ``max_offset_m`` does to the smallest training window, when it is not below half its edge (else None).
+
+        A window centred more than half its edge from the truth does not hold it: such a draw is replaced by the
+        sample's own window, so fewer random windows are trained on than ``windows_per_sample`` says
+        (:func:`~bevclassic.synth.search_window.perturbed_window` refuses such an offset outright).
+        """
+        def half_edge(item: _Item) -> float:
+            return min(item.window[2] - item.window[0], item.window[3] - item.window[1]) / 2
+
+        smallest = min(self.items, key=half_edge)  # the first of equals: the earliest sample
+        half = half_edge(smallest)
+        if max_offset_m < half:
+            return None
+        return (f"max_offset_m {max_offset_m:g} is not below half the smallest training window's edge, {half:g} m "
+                f"(sample {smallest.sample_id}, {Path(smallest.map_key[0]) / 'samples.jsonl'}:{smallest.line}): a "
+                f"random window drawn further from the truth does not hold it and is replaced by the sample's own "
+                f"window")
 
     def example(self, item: _Item, window) -> Example | None:
         stack, frame = self.maps[item.map_key]
@@ -216,34 +239,11 @@ def _batch_loss(model, batch: list[Example], *, lambda_ce: float, sigma_d: float
     return total / len(batch), logits_all
 
 
-def max_offset_note(datasets: Sequence[Dataset], max_offset_m: float) -> str | None:
-    """What ``max_offset_m`` does to the smallest training window, when it is not below half its edge (else None).
-
-    A window centred more than half its edge from the truth does not hold it: such a draw is replaced by the
-    sample's own window, so fewer random windows are trained on than ``windows_per_sample`` says
-    (:func:`~bevclassic.synth.search_window.perturbed_window` refuses such an offset outright).
-    """
-    smallest = None  # (half edge, dataset, sample)
-    for dataset in datasets:
-        for s in dataset:
-            if s.pose is None or s.query is None:  # not trained on
-                continue
-            b = dataset.window_bounds(s)
-            half = min(b[2] - b[0], b[3] - b[1]) / 2
-            if smallest is None or half < smallest[0]:
-                smallest = (half, dataset, s)
-    if smallest is None or max_offset_m < smallest[0]:
-        return None
-    half, dataset, s = smallest
-    return (f"max_offset_m {max_offset_m:g} is not below half the smallest training window's edge, {half:g} m "
-            f"(sample {s.id}, {dataset.root / 'samples.jsonl'}:{s.line}): a random window drawn further from the "
-            f"truth does not hold it and is replaced by the sample's own window")
-
-
 def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainConfig(), val: Dataset | None = None,
           progress: Callable | None = None, on_epoch: Callable[[dict], None] | None = None,
           max_steps: int | None = None,
-          checkpoint: Callable[[CrossAttentionRetriever, list[dict]], None] | None = None) -> TrainResult:
+          checkpoint: Callable[[CrossAttentionRetriever, list[dict]], None] | None = None,
+          on_note: Callable[[str], None] | None = None) -> TrainResult:
     """Train a :class:`CrossAttentionRetriever` on ``dataset``.
 
     Parameters
@@ -257,12 +257,19 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
     max_steps : stop after this many optimiser steps in total (for tests).
     checkpoint : called after each epoch with the model and the history so far (e.g. to save it, so
         that an interrupted run keeps its finished epochs).
+    on_note : called, before the first epoch, with each note of :attr:`TrainResult.notes` (e.g. an offset
+        ``max_offset_m`` that leaves random windows without their truth).
     """
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1 (or None), got {max_steps}")
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     data = TrainingSet(dataset, config.model)
+    note = data.max_offset_note(config.max_offset_m)
+    notes = [note] if note else []
+    if on_note is not None:
+        for note in notes:
+            on_note(note)
     model = CrossAttentionRetriever(config.model, data.classes).to(config.device)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
@@ -323,7 +330,7 @@ def train(dataset: Dataset | Sequence[Dataset], *, config: TrainConfig = TrainCo
         if steps >= total_steps:
             break
     model.eval()
-    return TrainResult(model.cpu(), history)
+    return TrainResult(model.cpu(), history, notes)
 
 
 def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainConfig | None = None,
