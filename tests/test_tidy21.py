@@ -450,3 +450,79 @@ def test_synth_seed_beyond_64_bits_is_refused_before_any_work(tmp_path, capsys, 
     assert not out.exists()
     write_dataset(out, seed=2 ** 64 - 1, samples=1, frames=2, town=small_town)
     assert (out / "queries" / "synth18446744073709551615_00000_h0_valid.png").is_file()
+
+
+# --- mend21 (review21 findings 6, 9, 11) --------------------------------------------------------------------
+@pytest.mark.parametrize("given, said", [
+    # inline JSON text of an object, or of a number, was "--T ...: not a JSON matrix and no such file"
+    ('{"T_ego_lidar": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}',
+     "--T: holds a JSON object (keys: T_ego_lidar), not a matrix; --T takes a 4x4 matrix as JSON text"),
+    ("1", "--T: must be a finite 4x4 matrix, got shape ()"),
+    ('{"T_ego_lidar": [[1, 0',
+     "--T is not valid JSON (Expecting ',' delimiter: line 1 column 23 (char 22)); --T takes"),
+    ("[[1, 0", "--T is not valid JSON (Expecting ',' delimiter: line 1 column 7 (char 6)); --T takes"),
+])
+def test_bev_T_inline_json_text_is_read_as_json_before_any_file(tmp_path, capsys, monkeypatch, given, said):
+    """review21 (6): JSON text not starting with "[" was taken for a file name; the object message was reachable
+    only through a file."""
+    from bevclassic.cli import main
+    from test_session19 import _sweep
+
+    monkeypatch.chdir(tmp_path)
+    _sweep().tofile("a.bin")
+    base = ["bev", "a.bin", "--format", "kitti_bin", "-q"]
+    assert main(base + ["--out", "bad", "--T", given]) == 1
+    err = capsys.readouterr().err
+    assert said in err and "no such file" not in err, err
+    assert not (tmp_path / "bad" / "bev.png").exists()
+    inline = json.dumps([[0, -1, 0, 0.5], [1, 0, 0, 0], [0, 0, 1, 1.8], [0, 0, 0, 1]])
+    assert main(base + ["--out", "good", "--T", inline]) == 0  # the matrix as text, as before
+    assert (tmp_path / "good" / "bev.png").is_file()
+
+
+def test_lanelet2_member_of_empty_type_is_no_way_of_the_map_frame(tmp_path):
+    """review21 (9): the streamed reader took a relation member with type="" for a way (the old reader did not):
+    a stray way at (0, 0) so listed moved the map's UTM zone, and every coordinate with it."""
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    def write(path, stray_member: str):
+        nodes = "".join(f"  <node id='{i + 1}' lat='{49.0 + (i // 5) * 3e-5:.6f}' lon='{8.4 + (i % 5) * 1e-4:.6f}' />\n"
+                        for i in range(10))
+        path.write_text(
+            "<?xml version='1.0'?>\n<osm version='0.6'>\n" + nodes
+            + "  <node id='90' lat='0.0' lon='0.0' />\n  <node id='91' lat='0.0' lon='0.0001' />\n"
+            + "".join(f"  <way id='{w}'>" + "".join(f"<nd ref='{r}' />" for r in refs)
+                      + "<tag k='type' v='line_thin' /><tag k='subtype' v='solid' /></way>\n"
+                      for w, refs in ((100, range(1, 6)), (101, range(6, 11))))
+            + "  <way id='102'><nd ref='90' /><nd ref='91' /></way>\n"
+            + "  <relation id='200'><member type='way' ref='100' role='left' />"
+            + "<member type='way' ref='101' role='right' />" + stray_member
+            + "<tag k='type' v='lanelet' /><tag k='subtype' v='road' /></relation>\n</osm>\n")
+        return path
+
+    plain = read_lanelet2(write(tmp_path / "plain.osm", ""))
+    empty = read_lanelet2(write(tmp_path / "empty.osm", "<member type='' ref='102' role='centerline' />"))
+    assert plain.projection.zone == 32  # Karlsruhe
+    assert empty.projection == plain.projection
+    assert [f.geometry.wkb for f in empty.features] == [f.geometry.wkb for f in plain.features]
+    typed = read_lanelet2(write(tmp_path / "typed.osm", "<member type='way' ref='102' role='centerline' />"))
+    assert typed.projection.zone == 31  # a member of type way counts: the rule tells the two apart
+
+
+def test_train_says_an_offset_leaving_windows_without_their_truth_to_the_library_too(query_set):
+    """review21 (11): only the CLI said it, from a second pass over the datasets repeating TrainingSet's sample
+    filter; `learned.train.train()` with the same offset said nothing."""
+    pytest.importorskip("torch")
+    from bevclassic.dataset import Dataset
+    from bevclassic.learned.nets import ModelConfig
+    from bevclassic.learned.train import TrainConfig, train
+
+    note = (f"max_offset_m 250 is not below half the smallest training window's edge, 250 m (sample synth6_00000, "
+            f"{query_set / 'samples.jsonl'}:1): a random window drawn further from the truth does not hold it and "
+            f"is replaced by the sample's own window")
+    for offset, notes in ((250, [note]), (249, [])):
+        heard = []
+        result = train(Dataset(query_set), config=TrainConfig(epochs=1, max_offset_m=offset,
+                                                              model=ModelConfig(backbone="tiny")),
+                       max_steps=1, on_note=heard.append)
+        assert result.notes == notes and heard == notes
