@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from bevclassic import integrity
+from bevclassic.metrics import ece
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -151,20 +152,14 @@ def _collect(job):
     return out
 
 
-def calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
-    """ECE over equal-width bins, weighted by bin count (the format's definition)."""
-    idx = np.minimum((p * bins).astype(int), bins - 1)
-    return float(sum(abs(p[idx == b].mean() - y[idx == b].mean()) * (idx == b).sum()
-                     for b in range(bins) if (idx == b).any()) / len(p))
-
-
 def fit_score(p: np.ndarray, y: np.ndarray) -> float:
-    """What the fit's choices minimise, out of fold: ECE + Brier."""
-    return calibration_error(p, y) + float(np.mean((p - y) ** 2))
+    """What the fit's choices minimise, out of fold: ECE (the format's, ``metrics.ece``) + Brier."""
+    return ece(p, y) + float(np.mean((p - y) ** 2))
 
 
-def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
-    """Logistic probabilities of each sample from a model fitted without its fold."""
+def out_of_fold(X, y, groups, l2: float, features=integrity.FEATURES) -> np.ndarray:
+    """Logistic probabilities of each sample from a model fitted without its fold (on the columns
+    ``features`` of ``X``)."""
     ug = sorted(set(groups))
     fold_of = {g: i % FOLDS for i, g in enumerate(ug)}
     folds = np.array([fold_of[g] for g in groups])
@@ -173,7 +168,7 @@ def out_of_fold(X, y, groups, l2: float) -> np.ndarray:
     p = np.zeros(len(y))
     for f in range(FOLDS):
         tr, te = folds != f, folds == f
-        m = integrity.fit_model(X[tr], y[tr], l2=l2)
+        m = integrity.fit_model(X[tr], y[tr], features=features, l2=l2)
         p[te] = m.predict(X[te])
     return p
 
@@ -190,8 +185,8 @@ def select_and_fit(X, y, groups, meta: dict) -> tuple[integrity.P2MModel, dict]:
     iso_score = fit_score(p_iso, y)
     use_iso = iso_score < logistic_score
     cap_m, cap_scores = choose_slide_cap(p_iso if use_iso else p_oof, y, X)
-    report = {"l2": l2, "cv_logistic": {"ece": calibration_error(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
-              "cv_isotonic": {"ece": calibration_error(p_iso, y), "brier": float(np.mean((p_iso - y) ** 2))},
+    report = {"l2": l2, "cv_logistic": {"ece": ece(p_oof, y), "brier": float(np.mean((p_oof - y) ** 2))},
+              "cv_isotonic": {"ece": ece(p_iso, y), "brier": float(np.mean((p_iso - y) ** 2))},
               "isotonic": bool(use_iso), "slide_cap_m": cap_m, "cv_slide_cap": cap_scores}
     model = integrity.fit_model(X, y, l2=l2, isotonic=p_oof if use_iso else None,
                                 meta={**meta, "cv": report}, slide_cap_m=cap_m)
@@ -245,17 +240,10 @@ def ablation(tables, fam: str) -> None:
                        ("without far look-alikes / latest frame",
                         [i for i, f in enumerate(integrity.FEATURES) if f not in new]),
                        ("level-0 ratio only", [integrity.FEATURES.index("level0_margin")])):
-        feats = [integrity.FEATURES[i] for i in cols]
-        ug = sorted(set(groups))
-        fold_of = {g: i % FOLDS for i, g in enumerate(ug)}
-        folds = (np.array([fold_of[g] for g in groups]) + np.arange(len(y))) % FOLDS
-        p = np.zeros(len(y))
-        for f in range(FOLDS):
-            tr, te = folds != f, folds == f
-            p[te] = integrity.fit_model(X[tr][:, cols], y[tr], features=feats, l2=0.03).predict(X[te][:, cols])
+        p = out_of_fold(X[:, cols], y, groups, 0.03, features=[integrity.FEATURES[i] for i in cols])
         sel = p >= 0.9
         prec = f"{100 * y[sel].mean():.1f} %" if sel.any() else "-"
-        print(f"| {fam} | {name} | {calibration_error(p, y):.3f} | {np.mean((p - y) ** 2):.3f} | "
+        print(f"| {fam} | {name} | {ece(p, y):.3f} | {np.mean((p - y) ** 2):.3f} | "
               f"{100 * sel.mean():.0f} % | {prec} | {int((sel & (err > 10)).sum())} | "
               f"{p[err > 10].max() if (err > 10).any() else float('nan'):.3f} |", flush=True)
 

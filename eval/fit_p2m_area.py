@@ -89,12 +89,12 @@ def _fit(rows) -> tuple[float, float, float, float]:
 
 
 def _metrics(ps, errs) -> dict:
-    from fit_p2m import calibration_error
+    from bevclassic.metrics import ece
 
     ps, errs = np.asarray(ps, float), np.asarray(errs, float)
     y = (errs <= 2.0).astype(float)
     hi = ps >= 0.9
-    return {"n": len(ps), "within_2m": float(y.mean()), "ece": calibration_error(ps, y),
+    return {"n": len(ps), "within_2m": float(y.mean()), "ece": ece(ps, y),
             "cov90": float(hi.mean()), "prec90": float(y[hi].mean()) if hi.any() else float("nan"),
             "sure_wrong": int(np.sum(hi & (errs > 10.0))), "max_p_off": float(ps[y == 0].max(initial=0.0))}
 

@@ -20,16 +20,17 @@ from pathlib import Path
 import numpy as np
 
 from bevclassic import integrity
+from bevclassic.metrics import ece
 
 import _common
 from _common import REPO
-from fit_p2m import SETS, calibration_error, oof_bounded
+from fit_p2m import SETS, oof_bounded
 
 
 def _row(label: str, p: np.ndarray, y: np.ndarray, err: np.ndarray) -> tuple:
     sure = p >= 0.9
     half = p >= 0.5
-    return (label, len(p), calibration_error(p, y), half.mean(), y[half].mean() if half.any() else None,
+    return (label, len(p), ece(p, y), half.mean(), y[half].mean() if half.any() else None,
             sure.mean(), y[sure].mean() if sure.any() else None, int((sure & (err > 10.0)).sum()))
 
 

@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from bevclassic import integrity
+from bevclassic.metrics import ece
 
 import _common
 from _common import REPO
-from fit_p2m import SETS, build, calibration_error, default_data
+from fit_p2m import SETS, build, default_data
 
 NAMES = ("synth_noisy_s12", "synth_hard_s14", "holland_noisy_s1")
 
@@ -55,7 +56,7 @@ def main() -> int:
     for k, v in out.items():
         p = np.array(v)
         sel = p >= 0.9
-        rows.append((k, calibration_error(p, y), np.mean((p - y) ** 2), sel.mean(), y[sel].mean() if sel.any() else None))
+        rows.append((k, ece(p, y), np.mean((p - y) ** 2), sel.mean(), y[sel].mean() if sel.any() else None))
     print("\n".join(_common.markdown_table(
         ["rule", _common.Column("ECE", fmt=".3f"), _common.Column("Brier", fmt=".3f"),
          _common.Column("coverage at 0.9", fmt=lambda v: _common.pct(v, 0, " %")),
