@@ -885,16 +885,17 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
 
 
 def _history_out_of_reach(query: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> str | None:
-    """Why a history frame cannot overlap the current query (None when it can). A rel_pose written as the
-    earlier frame's world pose (hundreds of metres) puts the frame off the query: fused, it adds nothing,
-    while the run still counts it among the frames used."""
-    reach = sum(0.5 * b.resolution * math.hypot(*b.shape) for b in (query, earlier))
-    d = math.hypot(rel_pose.x, rel_pose.y)
-    if d <= reach:
+    """Why a history frame cannot overlap the current query (None when it can), by the localizer's own
+    rule (:func:`~bevclassic.segmentation.query.reaches_canvas`: it fuses and counts only such frames). A
+    rel_pose written as the earlier frame's world pose (hundreds of metres) puts the frame off the query."""
+    from .segmentation.query import reaches_canvas
+
+    if reaches_canvas(query, earlier, rel_pose):
         return None
-    return (f"puts this earlier frame {d:.4g} m from the current one, farther than the two rasters reach "
-            f"({reach:.0f} m): fused, it adds nothing. rel_pose is the earlier ego pose in the current ego frame "
-            f"(odometry, a few metres a frame), not a world pose")
+    d = math.hypot(rel_pose.x, rel_pose.y)
+    return (f"puts this earlier frame {d:.4g} m from the current one, where nothing it observed reaches the "
+            f"current query's canvas: it adds nothing and is not counted among the frames used. rel_pose is the "
+            f"earlier ego pose in the current ego frame (odometry, a few metres a frame), not a world pose")
 
 
 #: farther than this from the current ego frame, an earlier sweep's points fall off a lidar BEV of the usual size

@@ -26,8 +26,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Mapping, Sequence
 
-import numpy as np
-
 from . import integrity, registry
 from .config import from_mapping, option, to_mapping
 from .dataset import Hypothesis
@@ -329,7 +327,7 @@ class Localizer:
         it would report a fusion that did not happen). When none can, the raster is ``current`` itself,
         as with ``frames`` 1.
         """
-        from .segmentation.query import accumulate_frames
+        from .segmentation.query import accumulate_frames, reaches_canvas
 
         n = self.config.frames - 1
         recent = [f for f in list(history)[-n:] if reaches_canvas(current, *f)] if n > 0 else []
@@ -454,28 +452,6 @@ class Localizer:
             tp = time.perf_counter()
             index = self.prepare(window, grid)
         return index, index_s, time.perf_counter() - tp
-
-
-def reaches_canvas(current: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> bool:
-    """Whether the bounding box of ``earlier``'s observed pixels, placed by ``rel_pose`` (its ego frame in
-    ``current``'s), overlaps ``current``'s canvas: False when the earlier frame cannot add evidence to it.
-    The canvas, not what ``current`` observed: fusion fills the pixels the current frame missed too."""
-    import cv2
-
-    from .geometry import pixel_transform
-
-    rows, cols = np.nonzero(earlier.valid)
-    if not len(rows):
-        return False
-    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
-    # corners in continuous pixels, (u = column, v = row) as EgoFrame.pixel_from_ego gives them
-    theirs = np.array([[c0, r0], [c1, r0], [c1, r1], [c0, r1]], np.float64)
-    h, w = current.frame.shape
-    canvas = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
-    t = pixel_transform(current.frame.pixel_from_ego(), rel_pose, earlier.frame.pixel_from_ego())
-    placed = theirs @ t[:2, :2].T + t[:2, 2]
-    area, _ = cv2.intersectConvexConvex(canvas, placed.astype(np.float32))
-    return area > 0.0
 
 
 def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchGrid,

@@ -283,7 +283,7 @@ def test_validate_warns_of_history_frames_that_cannot_overlap_the_query(tmp_path
     assert not errors and len(summary["warnings"]) == 1
     w = summary["warnings"][0]
     assert w.startswith(f"{d / 'samples.jsonl'}:2, key 'history[0].rel_pose': puts this earlier frame ")
-    assert "farther than the two rasters reach (85 m)" in w and "not a world pose" in w
+    assert "nothing it observed reaches the current query's canvas" in w and "not a world pose" in w
 
 
 # --- synth --level: kernel radii and shape counts are bounded ---------------------------------------------------

@@ -144,3 +144,35 @@ def test_a_lidar_bev_counts_the_sweeps_it_accumulated(lidar_history_dataset, opt
     cfg = resolve("lidar", {"segmenter": {"options": options}} if options else None)[1]
     result = Localizer(LocalizerConfig.from_mapping(cfg)).localize_sample(ds, sample)
     assert result.frames_used == used
+
+
+def test_validate_warns_by_the_rule_the_localizer_counts_by(tmp_path):
+    # a history frame 60 m behind that observed only its own rear 10 m: its canvas is within reach of the query
+    # (validate's old rule, the rasters' half-diagonals, said nothing), but nothing it observed reaches the
+    # query's canvas, so the localizer neither fuses nor counts it; validate now says so
+    import json
+
+    import cv2
+
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=43, samples=1, frames=2, town_size_m=600.0)
+    rec = json.loads((d / "samples.jsonl").read_text())
+    hist = rec["history"][0]
+    rel = dict(hist["rel_pose"])
+    assert validate_dataset(d)[2]["warnings"] == []
+    hist["rel_pose"] = {"x": -60.0, "y": 0.0, "yaw": 0.0}
+    (d / "samples.jsonl").write_text(json.dumps(rec) + "\n")
+    assert validate_dataset(d)[2]["warnings"] == []  # the whole earlier frame observed: it reaches
+    valid_key = next(k for k in hist if k.endswith("valid"))
+    mask_path = d / hist[valid_key]
+    mask = cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)
+    mask[: mask.shape[0] - 20] = 0  # observed: only the rear 10 m (the last 20 rows at 0.5 m/px)
+    cv2.imwrite(str(mask_path), mask)
+    w = validate_dataset(d)[2]["warnings"]
+    assert len(w) == 1 and "history[0].rel_pose" in w[0] and "reaches the current query's canvas" in w[0]
+    hist["rel_pose"] = rel
+    (d / "samples.jsonl").write_text(json.dumps(rec) + "\n")
+    assert validate_dataset(d)[2]["warnings"] == []

@@ -20,7 +20,7 @@ from ..raster import BEVRaster
 from ..registry import register
 from ..stages import SensorInput
 
-__all__ = ["QuerySegmenter", "accumulate_frames", "FUSE_MODES"]
+__all__ = ["QuerySegmenter", "accumulate_frames", "reaches_canvas", "FUSE_MODES"]
 
 FUSE_MODES = ("max", "mean")
 
@@ -95,3 +95,23 @@ def accumulate_frames(current: BEVRaster, history: Sequence[tuple[BEVRaster, Pos
     if fuse == "mean":
         acc = np.divide(acc, np.maximum(count, 1.0)[None])
     return BEVRaster(np.clip(acc, 0.0, 1.0).astype(np.float32), current.classes, frame, valid)
+
+
+def reaches_canvas(current: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> bool:
+    """Whether the bounding box of ``earlier``'s observed pixels, placed by ``rel_pose`` (its ego frame in
+    ``current``'s), overlaps ``current``'s canvas: False when the earlier frame cannot add evidence to it.
+    The canvas, not what ``current`` observed: fusion fills the pixels the current frame missed too."""
+    import cv2
+
+    rows, cols = np.nonzero(earlier.valid)
+    if not len(rows):
+        return False
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    # corners in continuous pixels, (u = column, v = row) as EgoFrame.pixel_from_ego gives them
+    theirs = np.array([[c0, r0], [c1, r0], [c1, r1], [c0, r1]], np.float64)
+    h, w = current.frame.shape
+    canvas = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
+    t = pixel_transform(current.frame.pixel_from_ego(), rel_pose, earlier.frame.pixel_from_ego())
+    placed = theirs @ t[:2, :2].T + t[:2, 2]
+    area, _ = cv2.intersectConvexConvex(canvas, placed.astype(np.float32))
+    return area > 0.0
