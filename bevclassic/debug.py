@@ -307,7 +307,8 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
     base = _map_base(window)  # coloured once for the window and the place-search pictures
     wimg = _window_picture(window, grid, result, truth, base)
     files["window"] = save_rgb(out / "window.png", wimg).name
-    panels.append(label(wimg, "window: cell scores, #1 red, hypotheses orange, truth green"))
+    panels.append(label(wimg, "window: cell scores, #1 red, #2-#5 cyan (next coarse cells), hypotheses orange, "
+                              "truth green"))
     place_verdict = None
     if result.retrieval is not None and "place_search" in result.retrieval.debug:
         from .retrieval.place_search import place_search_verdict

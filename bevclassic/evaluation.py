@@ -597,8 +597,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < want}
     if fewer:
         tell(f"frames={want}, but {sum(fewer.values())} of {sum(metrics['frames_used'].values())} sample(s) were "
-             f"localized with fewer (at most {max(fewer)}): their history is shorter, or their BEV is built from "
-             "sensors, into which history query rasters are not fused")
+             f"localized with fewer (at most {max(fewer)}): their history is shorter, a history frame cannot reach "
+             "the query (validate names it), or their BEV is built from sensors, into which no history query raster "
+             "is fused (a lidar BEV accumulates sensors.lidar_history up to the segmenter's max_history)")
     return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
                    segmenters=segmenters, notes=tuple(notes), errors=len(errors), samples=len(samples))
 

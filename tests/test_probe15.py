@@ -686,7 +686,8 @@ def test_localize_says_when_it_fused_fewer_frames_than_asked(tmp_path, town3, ca
 
     sid = json.loads((town3 / "samples.jsonl").read_text().splitlines()[0])["id"]
     assert main(["localize", str(town3), "--id", sid, "--out", str(tmp_path / "b"), "--set", "frames=3"]) == 0
-    assert "  frames    1 of 3 fused (fewer than asked: the sample's history is shorter)" in capsys.readouterr().out
+    assert "  frames    1 of 3 fused (fewer than asked: the sample's history is shorter, a history frame cannot reach" \
+        in capsys.readouterr().out
     assert main(["localize", str(town3), "--id", sid, "--out", str(tmp_path / "b")]) == 0
     assert "frames" not in capsys.readouterr().out.split("top-1 cell")[0]  # frames=1: nothing to say
 

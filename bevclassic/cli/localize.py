@@ -85,7 +85,8 @@ def run(args) -> int:
         print(f"  error     {b['error']['position_m']:.2f} m, {b['error']['heading_deg']:.2f} deg")
     want = loc.config.frames
     if want > 1:  # eval says when fewer frames were fused than asked; so does the debugging bundle now
-        fewer = " (fewer than asked: the sample's history is shorter)" if b["frames_used"] < want else ""
+        fewer = (" (fewer than asked: the sample's history is shorter, a history frame cannot reach the query, or "
+                 "the BEV is built from sensors, which fuse their own sweeps)" if b["frames_used"] < want else "")
         print(f"  frames    {b['frames_used']} of {want} fused{fewer}")
     print(f"  top-1 cell {b['cell']} (truth cell {b['true_cell']})")
     print(f"  timings   " + ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in b["timings_s"].items()))
