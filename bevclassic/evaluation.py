@@ -857,7 +857,7 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
 def run_summary(metrics: dict) -> list[tuple[str, str]]:
     """(name, value) rows of the headline numbers, for the CLI's results table."""
     o = metrics["splits"]["overall"]
-    from .report import pct
+    from .report import number_text, pct
 
     rows = [("samples", str(o["n"])), ("localized (ok)", f"{o['n_ok']}")]
     if metrics.get("n_unscored"):  # "samples 0" alone read as nothing localized on a dataset without truth
@@ -866,7 +866,7 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
     rows += [(f"Recall@{k} m", pct(v)) for k, v in o["recall_m"].items()]
     rows += [(f"heading@{k} deg", pct(v)) for k, v in o["heading_recall_deg"].items()]
     med = o["median_error_m"]
-    rows.append(("median error", "-" if med is None else f"{med:.2f} m"))
+    rows.append(("median error", number_text(med, " m")))
     it = o.get("integrity")
     if it:
         at = it["at"]["0.9"]

@@ -30,7 +30,7 @@ import numpy as np
 
 from .dataset import Prediction
 from .metrics import SampleScore
-from .report import pct
+from .report import number_text, pct
 
 __all__ = ["write_plots", "error_cdf", "error_histogram", "robustness", "score_heatmaps",
            "reliability_diagram", "coverage_precision", "hypotheses_picture"]
@@ -44,6 +44,10 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+#: an error (m) beyond which a plot draws at this distance: 1.5 x 1.15 of it stays a finite axis limit
+_FAR_M = 1e300
 
 
 def _save(fig, path: Path) -> Path:
@@ -104,8 +108,10 @@ def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> P
                 meds.append(float(np.median(err[sel])))
                 counts.append(int(sel.sum()))
         finite = [m for m in meds if math.isfinite(m)]
-        top = max(finite + [1.0]) * 1.5
-        ys = [m if math.isfinite(m) else top for m in meds]
+        # another tool's pose at a sentinel such as 1.8e308 (DBL_MAX) is a finite error whose 1.5 x 1.15
+        # overflowed: the axis limit was inf, a traceback after the run had been scored
+        top = min(max(finite + [1.0]), _FAR_M) * 1.5
+        ys = [min(m, top) if math.isfinite(m) else top for m in meds]
         ax.plot(xs, ys, "o-")
         for x, y, m, c in zip(xs, ys, meds, counts):
             ax.annotate(("fail" if not math.isfinite(m) else "") + f" n={c}", (x, y), fontsize=7,
@@ -263,7 +269,8 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
             (h.pose, h.p_2m, "tab:orange", f"#{i + 1}") for i, h in enumerate(shown)]
         span = 10.0
         for pose, p, color, name in poses:
-            dx, dy = pose.x - t.x, pose.y - t.y
+            # a pose at a sentinel such as DBL_MAX: drawn at the far edge (a span of 1.15 x 1.8e308 is inf)
+            dx, dy = (min(max(d, -_FAR_M), _FAR_M) for d in (pose.x - t.x, pose.y - t.y))
             span = max(span, abs(dx) * 1.15, abs(dy) * 1.15)
             ax.arrow(dx, dy, 0.12 * span * math.cos(pose.yaw), 0.12 * span * math.sin(pose.yaw),
                      width=0.012 * span, color=color, length_includes_head=True)
@@ -279,7 +286,7 @@ def hypotheses_picture(path: Path, scores: Sequence[SampleScore], preds: Mapping
         ax.set_ylabel("north of truth (m)", fontsize=7)
         ax.tick_params(labelsize=7)
         more = f" (+{len(s.hypotheses) - len(shown)} more)" if len(s.hypotheses) > len(shown) else ""
-        ax.set_title(f"{s.id}\nerror {s.pose_error_m:.1f} m, p_2m {s.p_2m:.2f}{more}", fontsize=8)
+        ax.set_title(f"{s.id}\nerror {number_text(s.pose_error_m, ' m', 1)}, p_2m {s.p_2m:.2f}{more}", fontsize=8)
     fig.suptitle("answer (red) and hypotheses (orange) around the truth (green, 2 m circle)", fontsize=9)
     return _save(fig, path)
 

@@ -39,8 +39,12 @@ def md_cell(text) -> str:
     return " ".join(str(text).split()).replace("|", "\\|")
 
 
-def _num(v, unit="", nd: int = 2) -> str:
-    return "-" if v is None else f"{v:.{nd}f}{unit}"
+def number_text(v, unit="", nd: int = 2) -> str:
+    """``v`` with ``nd`` decimals, ``"-"`` for None; past 10^9 in three digits (another tool's pose at a
+    sentinel such as DBL_MAX made a median error of 309 digits)."""
+    if v is None:
+        return "-"
+    return f"{v:.{nd}f}{unit}" if abs(v) < 1e9 else f"{v:.3g}{unit}"
 
 
 def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str,
@@ -78,8 +82,8 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
     for k, v in o["recall_m"].items():
         paper = PAPER.get(f"recall_{k}", "-")
         lines.append(f"| {k} | {pct(v)} | {paper} | {float(k) * scale:.1f} | {pct(o['scaled_recall_m'][k])} |")
-    lines += ["", f"Median position error over localized samples: {_num(o['median_error_m'], ' m')}; "
-              f"median heading error: {_num(o['median_yaw_error_deg'], ' deg')}.", ""]
+    lines += ["", f"Median position error over localized samples: {number_text(o['median_error_m'], ' m')}; "
+              f"median heading error: {number_text(o['median_yaw_error_deg'], ' deg')}.", ""]
     lines += ["## Heading recall", "", "| a (deg) | recall |", "|---|---|"]
     for k, v in o["heading_recall_deg"].items():
         lines.append(f"| {k} | {pct(v)} |")
@@ -94,7 +98,7 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
         r = s["recall_m"]
         lines.append(f"| {name} | {s['n']} | {pct(s['top1x1'])} | {pct(s['top3x3'])} | {pct(r['1'])} | "
                      f"{pct(r['2'])} | {pct(r['5'])} | {pct(r['10'])} | "
-                     f"{pct(s['heading_recall_deg']['5'])} | {_num(s['median_error_m'], ' m')} |")
+                     f"{pct(s['heading_recall_deg']['5'])} | {number_text(s['median_error_m'], ' m')} |")
     if o.get("integrity"):
         lines += ["", *_integrity_lines(metrics, pictures)]
     t = metrics.get("timing") or {}
@@ -147,7 +151,8 @@ def _integrity_lines(metrics: Mapping, pictures: Sequence[str] = ()) -> list[str
         if not it:
             continue
         cells = [f"{pct(it['at'][t]['coverage'])} / {pct(it['at'][t]['precision'])}" for t in ts]
-        lines.append(f"| {name} | {it['n_with_p']} | {_num(it['ece'], nd=3)} | {_num(it['brier'], nd=3)} | "
+        lines.append(f"| {name} | {it['n_with_p']} | {number_text(it['ece'], nd=3)} | "
+                     f"{number_text(it['brier'], nd=3)} | "
                      + " | ".join(cells) + f" | {it['sure_and_wrong']} |")
     o = metrics["splits"]["overall"]["integrity"]
     lines += ["", f"Hypotheses: {o['with_hypotheses']} samples carry runners-up; for "
@@ -361,10 +366,10 @@ def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overa
             f"| {md_cell(name)} | {md_cell(rec.get('preset', '-'))} | {frames} | {s['n']} | {pct(s['top1x1'])} | "
             f"{pct(s['top3x3'])} | {pct(r['1'])} | {pct(r['2'])} | {pct(r['5'])} | {pct(r['10'])} | "
             f"{pct(sr['1'])} | {pct(sr['2'])} | {pct(h['1'])} | {pct(h['3'])} | {pct(h['5'])} | "
-            f"{_num(s['median_error_m'], ' m')} | {'-' if cpu is None else f'{cpu:.0f}'} |")
+            f"{number_text(s['median_error_m'], ' m')} | {'-' if cpu is None else f'{cpu:.0f}'} |")
         if with_p:
             it = s.get("integrity")
             lines[-1] += (" - | - | - | - |" if not it else
-                          f" {_num(it['ece'], nd=3)} | {pct(it['at']['0.9']['coverage'])} | "
+                          f" {number_text(it['ece'], nd=3)} | {pct(it['at']['0.9']['coverage'])} | "
                           f"{pct(it['at']['0.9']['precision'])} | {it['sure_and_wrong']} |")
     return "\n".join(lines) + "\n"
