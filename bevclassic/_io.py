@@ -17,7 +17,8 @@ from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
-__all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
+__all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "named_os_error", "check_out_dir",
+           "check_out_file",
            "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
 
@@ -84,10 +85,26 @@ def _umask() -> int:
     return mask
 
 
+def named_os_error(e: OSError, path: str | Path, hint: str = "") -> OSError:
+    """``e`` naming ``path`` (a write into an open file, or a temp file, raises without the file: a full
+    disk or a file-size limit said only "No space left on device" / "File too large"), ``hint`` after
+    the reason."""
+    return OSError(e.errno, f"{e.strerror or e}{hint}", str(path))
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Replace ``path`` with ``data`` so that a reader (or a crash) sees the old file or the
-    new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder."""
+    new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder.
+    An error names ``path`` (the earlier file is kept)."""
     path = Path(path)
+    try:
+        _atomic_write(path, data)
+    except OSError as e:
+        raise named_os_error(e, path, " (the file there, if any, is unchanged)") from None
+    _fsync_dir(path.parent)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         # mkstemp makes the file private (0600): metrics.json, config.json and a rewritten
@@ -110,7 +127,6 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         except OSError:
             pass
         raise
-    _fsync_dir(path.parent)
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

@@ -26,7 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json
+from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json, named_os_error
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import GridSpecError, SearchGrid, grid_spec
@@ -1318,7 +1318,7 @@ class PredictionWriter:
 
     def _named(self, e: OSError) -> OSError:
         """``e`` naming this file (a full disk said only "No space left on device")."""
-        return OSError(e.errno, f"{e.strerror or e} (the finished lines are kept; a re-run resumes)", str(self.path))
+        return named_os_error(e, self.path, " (the finished lines are kept; a re-run resumes)")
 
     def close(self) -> None:
         if not self._f.closed:

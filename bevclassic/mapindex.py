@@ -32,7 +32,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ._io import open_lock, take_lock
+from ._io import named_os_error, open_lock, take_lock
 from .errors import InputError
 from .limits import Limit
 from .raster import MapRaster
@@ -182,8 +182,10 @@ def save_index(path: str | Path, index, key: str, *, about: dict | None = None) 
             np.savez(fh, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
         os.chmod(tmp, 0o644)  # mkstemp makes it private; the cache is shared by workers and users
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError):  # `index --out` on a full disk said only "File too large"
+            raise named_os_error(e, path, " (nothing written)") from None
         raise
     return path
 

@@ -51,11 +51,18 @@ _FAR_M = 1e300
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    import io
+
     import matplotlib.pyplot as plt
 
+    from ._io import atomic_write_bytes
+
+    fig.tight_layout()
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=100)
     plt.close(fig)
+    # written whole or not at all, and an error names the picture (a full disk said only "File too large")
+    atomic_write_bytes(path, png.getvalue())
     return path
 
 

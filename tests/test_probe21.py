@@ -63,3 +63,47 @@ def test_a_pose_at_dbl_max_is_scored_plotted_and_printed_in_a_few_digits(small_d
     assert ("median error", "1.8e+308 m") in run_summary(run.metrics)
     assert "| 1.8e+308 m |" in compare_table([("r", *load_run(out))])
     assert max(len(line) for line in report.splitlines()) < 400
+
+
+# --- a full disk (a file-size limit): the error names the file, nothing written is lost -----------------
+def _limited_run(args: list[str], limit_bytes: int):
+    import os
+    import resource
+    import subprocess
+
+    def limit():  # Python ignores SIGXFSZ: a write past the limit raises EFBIG ("File too large")
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    return subprocess.run([sys.executable, "-m", "bevclassic", *args], capture_output=True, text=True,
+                          preexec_fn=limit, env=env, timeout=300)
+
+
+def test_a_full_disk_names_the_file_a_rewrite_could_not_write_and_keeps_the_old_one(small_dataset, tmp_path):
+    import bevclassic as bc
+
+    out = tmp_path / "r"
+    bc.evaluate(small_dataset, out, plots=False)
+    before = (out / "metrics.json").read_bytes()
+    assert len(before) > 4096
+    # the resume rewrites metrics.json: "bevclassic eval: error: File too large", no file named
+    done = _limited_run(["eval", str(small_dataset), "--out", str(out), "--no-plots", "-q"], 4096)
+    assert done.returncode == 1
+    assert f"File too large (the file there, if any, is unchanged): {out / 'metrics.json'}" in done.stderr
+    assert (out / "metrics.json").read_bytes() == before
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_a_full_disk_names_the_picture_and_the_index_file(small_dataset, tmp_path):
+    out = tmp_path / "r"
+    done = _limited_run(["eval", str(small_dataset), "--out", str(out), "-q"], 24 * 1024)
+    assert done.returncode == 1
+    # a plot past the limit: "File too large" alone, and (savefig writing in place) a torn PNG could stay
+    assert "File too large (the file there, if any, is unchanged): " in done.stderr
+    named = Path(done.stderr.strip().rsplit(": ", 1)[-1])
+    assert named.parent == out and named.suffix == ".png" and not named.exists()
+    assert len((out / "predictions.jsonl").read_text().splitlines()) == 3
+    done = _limited_run(["index", str(small_dataset / "maps" / "town.png"), "--out", str(tmp_path / "i.npz")],
+                        1 << 20)
+    assert done.returncode == 1
+    assert f"File too large (nothing written): {tmp_path / 'i.npz'}" in done.stderr
+    assert not list(tmp_path.glob("i.npz*"))
