@@ -92,19 +92,22 @@ def named_os_error(e: OSError, path: str | Path, hint: str = "") -> OSError:
     return OSError(e.errno, f"{e.strerror or e}{hint}", str(path))
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+def atomic_write_bytes(path: str | Path, data: bytes, *, sync: bool = True) -> None:
     """Replace ``path`` with ``data`` so that a reader (or a crash) sees the old file or the
     new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder.
-    An error names ``path`` (the earlier file is kept)."""
+    An error names ``path`` (the earlier file is kept). ``sync=False`` leaves out the two fsyncs
+    (the rename alone keeps a reader from a torn file; a dataset's thousands of PNGs took 6 ms
+    more each)."""
     path = Path(path)
     try:
-        _atomic_write(path, data)
+        _atomic_write(path, data, sync)
     except OSError as e:
         raise named_os_error(e, path, " (the file there, if any, is unchanged)") from None
-    _fsync_dir(path.parent)
+    if sync:
+        _fsync_dir(path.parent)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def _atomic_write(path: Path, data: bytes, sync: bool) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         # mkstemp makes the file private (0600): metrics.json, config.json and a rewritten
@@ -118,8 +121,9 @@ def _atomic_write(path: Path, data: bytes) -> None:
         os.chmod(tmp, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         try:

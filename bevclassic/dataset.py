@@ -31,7 +31,7 @@ from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import GridSpecError, SearchGrid, grid_spec
 from .raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
-                     read_bitmask_png, write_bitmask_png)
+                     read_bitmask_png, write_bitmask_png, write_image)
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
@@ -1075,10 +1075,9 @@ class DatasetWriter:
         write_bitmask_png(self.root / rel, (query.layers >= 0.5) & query.valid[None])
         vrel = None
         if write_valid or (write_valid is None and not query.valid.all()):
-            import cv2
-
             vrel = f"queries/{name}_valid.png"
-            cv2.imwrite(str(self.root / vrel), query.valid.astype(np.uint8) * 255)
+            # was cv2.imwrite unchecked: on a full disk a torn or missing mask, and the dataset written on
+            write_image(self.root / vrel, query.valid.astype(np.uint8) * 255)
         return rel, vrel
 
     def add_sample(self, sample: Sample | Mapping) -> None:

@@ -338,16 +338,27 @@ def bitmask_header_problem(depth: int, color: int) -> str | None:
             f"{PNG_COLOR_TYPES.get(color, f'colour type {color}')} at {depth} bit")
 
 
-def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
-    """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
+def write_image(path: str | Path, image: np.ndarray, params: Sequence[int] = ()) -> Path:
+    """Write ``image`` (as ``cv2.imwrite`` takes it) in the format of ``path``'s suffix, whole or not at
+    all (parent folders created). cv2.imwrite said only False on a full disk ("could not write ...",
+    no reason; an unchecked call left a torn file): an error names the file and the reason."""
     import cv2
+
+    from ._io import atomic_write_bytes
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), encode_bitmask(layers)):
-        raise OSError(f"could not write {path}")
-    tmp.replace(path)
+    ok, encoded = cv2.imencode(path.suffix, image, list(params))
+    if not ok:
+        raise ValueError(f"could not encode {path}: OpenCV writes no {path.suffix!r} image of "
+                         f"{image.dtype} {image.shape}")
+    atomic_write_bytes(path, encoded.tobytes(), sync=False)
+    return path
+
+
+def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
+    """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
+    write_image(path, encode_bitmask(layers))
 
 
 # --- map <-> query ---------------------------------------------------------------------

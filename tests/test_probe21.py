@@ -107,3 +107,34 @@ def test_a_full_disk_names_the_picture_and_the_index_file(small_dataset, tmp_pat
     assert done.returncode == 1
     assert f"File too large (nothing written): {tmp_path / 'i.npz'}" in done.stderr
     assert not list(tmp_path.glob("i.npz*"))
+
+
+_WRITE_QUERY = """
+import resource, sys
+import numpy as np
+from bevclassic.dataset import DatasetWriter
+from bevclassic.geometry import EgoFrame
+from bevclassic.raster import CLASSES, BEVRaster
+
+w = DatasetWriter(sys.argv[1], grid_cells=10)
+valid = np.random.default_rng(0).random((200, 200)) < 0.5  # noise: a PNG of some 5 KB, the query's 100 bytes
+query = BEVRaster(np.zeros((len(CLASSES), 200, 200), np.float32), CLASSES, EgoFrame((200, 200), 0.5), valid)
+resource.setrlimit(resource.RLIMIT_FSIZE, (2048, 2048))
+try:
+    print(w.write_query("q", query))
+except OSError as e:
+    print("OSError", e)
+"""
+
+
+def test_a_dataset_s_validity_mask_that_does_not_fit_is_an_error_naming_it(tmp_path):
+    import os
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, "-c", _WRITE_QUERY, str(tmp_path / "d")], capture_output=True,
+                          text=True, env=env, timeout=120)
+    # cv2.imwrite's False was not looked at: ('queries/q.png', 'queries/q_valid.png') returned, the mask torn
+    assert done.stdout.strip() == (f"OSError [Errno 27] File too large (the file there, if any, is unchanged): "
+                                   f"'{tmp_path / 'd' / 'queries' / 'q_valid.png'}'"), done.stderr
+    assert sorted(p.name for p in (tmp_path / "d" / "queries").iterdir()) == ["q.png"]

@@ -402,6 +402,8 @@ def write_camera_files(root: str | Path, sample_id: str, shots: Sequence[CameraS
     """
     import cv2
 
+    from ..raster import write_image
+
     root = Path(root)
     (root / "sensors").mkdir(parents=True, exist_ok=True)
     out = []
@@ -409,8 +411,7 @@ def write_camera_files(root: str | Path, sample_id: str, shots: Sequence[CameraS
         rel = f"sensors/{sample_id}_{shot.name}.{ext}"
         bgr = np.ascontiguousarray(np.asarray(shot.image)[..., ::-1])
         params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if ext == "jpg" else []
-        if not cv2.imwrite(str(root / rel), bgr, params):
-            raise OSError(f"could not write {root / rel}")
+        write_image(root / rel, bgr, params)
         out.append({"name": shot.name, "image": rel, "K": np.asarray(shot.K, float).tolist(),
                     "T_ego_cam": np.asarray(shot.T_ego_cam, float).tolist()})
     return out
