@@ -277,8 +277,11 @@ def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo, *, mmap:
 
 
 def cache_dir(dataset_root: str | Path) -> Path:
-    env = os.environ.get("BEVCLASSIC_INDEX_CACHE")
-    return Path(env) if env else Path(dataset_root) / ".cache" / "index"
+    """``$BEVCLASSIC_INDEX_CACHE`` (``~`` expanded), else ``<dataset>/.cache/index`` (also for a variable of
+    only spaces, as the limits read theirs). A quoted ``"~/cache"`` made a folder named ``~`` in the working
+    folder, and ``" "`` one named by a space."""
+    env = os.environ.get("BEVCLASSIC_INDEX_CACHE", "").strip()
+    return Path(env).expanduser() if env else Path(dataset_root) / ".cache" / "index"
 
 
 def cache_file(folder: str | Path, map_rel: str, key: str) -> Path:

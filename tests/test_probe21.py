@@ -138,3 +138,19 @@ def test_a_dataset_s_validity_mask_that_does_not_fit_is_an_error_naming_it(tmp_p
     assert done.stdout.strip() == (f"OSError [Errno 27] File too large (the file there, if any, is unchanged): "
                                    f"'{tmp_path / 'd' / 'queries' / 'q_valid.png'}'"), done.stderr
     assert sorted(p.name for p in (tmp_path / "d" / "queries").iterdir()) == ["q.png"]
+
+
+# --- environment variables ----------------------------------------------------------------------------
+@pytest.mark.parametrize("value, expected", [
+    ("~/bevcache", "HOME/bevcache"),  # quoted in a shell profile: a folder named "~" in the working folder
+    ("  ", "DATASET/.cache/index"),    # a folder named by two spaces
+    ("", "DATASET/.cache/index"),
+    (" /srv/cache ", "/srv/cache"),
+])
+def test_the_index_cache_variable_is_read_as_a_shell_user_means_it(monkeypatch, tmp_path, value, expected):
+    from bevclassic.mapindex import cache_dir
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", value)
+    want = expected.replace("HOME", str(tmp_path / "home")).replace("DATASET", str(tmp_path / "d"))
+    assert cache_dir(tmp_path / "d") == Path(want)
