@@ -16,7 +16,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from .geometry import EgoFrame, MapFrame
+from .geometry import EgoFrame, MapFrame, four_numbers
 from .raster import CLASSES, BEVRaster, MapRaster, decode_bitmask
 
 __all__ = ["localize", "as_query", "as_map"]
@@ -28,6 +28,9 @@ def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
     if isinstance(a, (str, os.PathLike)):  # was "expected an (H, W) uint8 bitmask ..., got shape ()"
         raise ValueError(f"{what}: got the file path {str(a)!r}; pass the array: read a bitmask PNG with "
                          "cv2.imread(path, cv2.IMREAD_UNCHANGED) (a dataset's samples: bc.Dataset)")
+    if isinstance(classes, str):  # read one letter a class: "duplicate class names in ('d', 'r', ...)"
+        raise ValueError(f"classes must be a sequence of class names, got the string {classes!r:.60}; one class "
+                         f"is ({classes!r:.60},)")
     arr = np.asarray(a)
     if arr.ndim == 2:
         if arr.dtype != np.uint8:
@@ -115,7 +118,7 @@ def as_map(map_raster: MapRaster | np.ndarray, *, resolution: float | None = Non
         raise ValueError("a map given as an array needs its resolution (m/px) and bounds "
                          "(x_min, y_min, x_max, y_max)")
     layers = _layers(map_raster, classes, "map").astype(bool)
-    return MapRaster(layers, tuple(classes), MapFrame(tuple(float(v) for v in bounds), float(resolution)))
+    return MapRaster(layers, tuple(classes), MapFrame(four_numbers(bounds, "bounds"), float(resolution)))
 
 
 def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, *,
@@ -174,7 +177,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     elif not isinstance(localizer, Localizer):  # a preset name here was "'str' object has no attribute"
         raise TypeError(f"localizer must be a bc.Localizer, got {type(localizer).__name__} {localizer!r:.60}; "
                         "a preset by name is preset=...")
-    bounds = tuple(float(v) for v in (window if window is not None else m.bounds))
+    bounds = four_numbers(window, "window") if window is not None else m.bounds
     # the dataset reader's check (one validator); its error names the argument as the caller wrote it
     # (the grid's own says "cells"), GridSpecError being a ValueError
     cells, cell_m = grid_spec(grid_cells, cell_m)

@@ -19,6 +19,7 @@ place that converts between the two conventions.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Iterable, Mapping, Sequence
 
@@ -178,6 +179,19 @@ class Pose2D:
         return abs(angle_diff(self.yaw, other.yaw))
 
 
+def four_numbers(v, what: str) -> tuple[float, float, float, float]:
+    """``v`` (x_min, y_min, x_max, y_max) as four finite floats, else ValueError naming ``what``. A string was
+    read one character at a time: ``"0,0,500,500"`` failed with "could not convert string to float: ','" and
+    ``"1289"`` passed as (1, 2, 8, 9)."""
+    items = None
+    if not isinstance(v, (str, bytes, Mapping)) and isinstance(v, Iterable):
+        items = list(v)
+    if (items is None or len(items) != 4
+            or not all(isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x) for x in items)):
+        raise ValueError(f"{what} must be 4 finite numbers (x_min, y_min, x_max, y_max), got {v!r:.80}")
+    return tuple(float(x) for x in items)
+
+
 def _check_res(resolution: float) -> float:
     if not (isinstance(resolution, (int, float)) and math.isfinite(resolution) and resolution > 0):
         raise ValueError(f"resolution must be a positive finite number, got {resolution!r}")
@@ -229,9 +243,7 @@ class MapFrame:
     resolution: float
 
     def __post_init__(self):
-        b = tuple(float(v) for v in self.bounds)
-        if len(b) != 4 or not all(math.isfinite(v) for v in b):
-            raise ValueError(f"bounds must be 4 finite numbers, got {self.bounds!r}")
+        b = four_numbers(self.bounds, "bounds")
         if not (b[2] > b[0] and b[3] > b[1]):
             raise ValueError(f"bounds must satisfy x_max > x_min and y_max > y_min, got {b}")
         object.__setattr__(self, "bounds", b)

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import four_numbers
+
 __all__ = ["SearchGrid", "GridSpecError", "grid_spec", "grid_shape"]
 
 
@@ -86,9 +88,9 @@ class SearchGrid:
     cells: int | tuple[int, int] = 10
 
     def __post_init__(self):
-        w = tuple(float(v) for v in self.window)
-        if len(w) != 4 or not all(math.isfinite(v) for v in w) or not (w[2] > w[0] and w[3] > w[1]):
-            raise ValueError(f"window must be finite [x_min, y_min, x_max, y_max], got {self.window!r}")
+        w = four_numbers(self.window, "window")
+        if not (w[2] > w[0] and w[3] > w[1]):
+            raise ValueError(f"window must satisfy x_max > x_min and y_max > y_min, got {w}")
         r, c = grid_shape(self.cells)
         object.__setattr__(self, "window", w)
         object.__setattr__(self, "cells", r if r == c else (r, c))
@@ -98,7 +100,7 @@ class SearchGrid:
         """Cells of a fixed edge ``cell_m``: ``round(height / cell_m)`` rows x ``round(width /
         cell_m)`` columns. Raises ValueError unless ``cell_m`` is a positive number (GridSpecError) and both
         edges are whole multiples of it."""
-        x0, y0, x1, y1 = (float(v) for v in window)
+        x0, y0, x1, y1 = four_numbers(window, "window")
         _, cell_m = grid_spec(cell_m=cell_m)
         rows, cols = round((y1 - y0) / cell_m), round((x1 - x0) / cell_m)
         for edge, n in ((y1 - y0, rows), (x1 - x0, cols)):

@@ -154,3 +154,49 @@ def test_the_index_cache_variable_is_read_as_a_shell_user_means_it(monkeypatch, 
     monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", value)
     want = expected.replace("HOME", str(tmp_path / "home")).replace("DATASET", str(tmp_path / "d"))
     assert cache_dir(tmp_path / "d") == Path(want)
+
+
+# --- the Python API: a window, bounds or class list given as a string -----------------------------------
+@pytest.fixture(scope="module")
+def demo_arrays():
+    import cv2
+
+    import bevclassic as bc
+
+    root = Path(__file__).resolve().parents[1] / "maps"
+    bits = cv2.imread(str(root / "demo_town.png"), cv2.IMREAD_UNCHANGED)
+    bounds = json.loads((root / "demo_town.json").read_text())["bounds"]
+    town = bc.as_map(bits, resolution=0.5, bounds=bounds)
+    return bits, bounds, bc.render_query(town, bc.Pose2D(354.0, 411.0, -1.7)).to_bitmask()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    # "could not convert string to float: ','"
+    ({"window": "50,50,550,550"},
+     "window must be 4 finite numbers (x_min, y_min, x_max, y_max), got '50,50,550,550'"),
+    # read as (1, 2, 5, 5): searched a 3 m x 3 m window
+    ({"window": "1255"}, "window must be 4 finite numbers (x_min, y_min, x_max, y_max), got '1255'"),
+    ({"window": 500}, "window must be 4 finite numbers (x_min, y_min, x_max, y_max), got 500"),
+    ({"window": (50, 50, True, 550)}, "window must be 4 finite numbers (x_min, y_min, x_max, y_max), got "
+                                      "(50, 50, True, 550)"),
+    ({"bounds": "0 0 600 600"}, "bounds must be 4 finite numbers (x_min, y_min, x_max, y_max), got '0 0 600 600'"),
+    # "duplicate class names in ('d', 'r', 'i', 'v', ...)"; "walk" would have been four classes
+    ({"classes": "drivable_area"},
+     "classes must be a sequence of class names, got the string 'drivable_area'; one class is ('drivable_area',)"),
+])
+def test_localize_refuses_a_string_where_numbers_or_names_go(demo_arrays, kwargs, message):
+    import bevclassic as bc
+
+    bits, bounds, query = demo_arrays
+    args = {"resolution": 0.5, "bounds": bounds, "window": (50, 50, 550, 550), **kwargs}
+    with pytest.raises(ValueError) as e:
+        bc.localize(query, bits, **args)
+    assert str(e.value) == message
+
+
+def test_a_window_as_a_numpy_array_still_localizes(demo_arrays):
+    import bevclassic as bc
+
+    bits, bounds, query = demo_arrays
+    r = bc.localize(query, bits, resolution=0.5, bounds=np.asarray(bounds), window=np.array([50, 50, 550, 550]))
+    assert r.ok and r.pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 0.5
