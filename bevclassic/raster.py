@@ -160,7 +160,12 @@ class BEVRaster:
             raise ValueError("layers contain NaN or inf")
         object.__setattr__(self, "layers", layers)
         object.__setattr__(self, "classes", _check_classes(self.classes, layers.shape[0]))
-        valid = np.ones(self.frame.shape, bool) if self.valid is None else np.asarray(self.valid, bool)
+        given = None if self.valid is None else np.asarray(self.valid)
+        if given is not None and given.dtype.kind in "fc" and not np.all(np.isfinite(given)):
+            # NaN is true as a bool: a float mask with NaN for "not seen" counted those pixels as observed
+            raise ValueError("valid mask holds NaN or inf; it is True where the ground was observed, False where "
+                             "not (a float raster's NaN pixels: valid=np.isfinite(raster))")
+        valid = np.ones(self.frame.shape, bool) if given is None else given.astype(bool, copy=False)
         if valid.shape != self.frame.shape:
             raise ValueError(f"valid mask shape {valid.shape} != frame shape {self.frame.shape}")
         object.__setattr__(self, "valid", valid)

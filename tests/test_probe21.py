@@ -200,3 +200,16 @@ def test_a_window_as_a_numpy_array_still_localizes(demo_arrays):
     bits, bounds, query = demo_arrays
     r = bc.localize(query, bits, resolution=0.5, bounds=np.asarray(bounds), window=np.array([50, 50, 550, 550]))
     assert r.ok and r.pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 0.5
+
+
+def test_a_validity_mask_with_nan_is_refused_not_read_as_observed(demo_arrays):
+    import bevclassic as bc
+
+    bits, bounds, query = demo_arrays
+    seen = np.ones(query.shape)
+    seen[:, :100] = np.nan  # "not observed" in a float raster; bool(nan) is True: counted as ground seen empty
+    with pytest.raises(ValueError, match=r"^valid mask holds NaN or inf; it is True where the ground was observed"):
+        bc.localize(query, bits, resolution=0.5, bounds=bounds, window=(50, 50, 550, 550), query_valid=seen)
+    r = bc.localize(query, bits, resolution=0.5, bounds=bounds, window=(50, 50, 550, 550),
+                    query_valid=np.isfinite(seen))
+    assert bc.as_query(query, valid=np.isfinite(seen)).valid[:, :100].sum() == 0 and r.ok
