@@ -449,6 +449,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     given = config if isinstance(config, Localizer) else None
     if given is not None:
         config = config.config.to_mapping()
+    if label is not None and (not isinstance(label, str) or (label and not label.strip())
+                              or not label.isprintable()):
+        # a line break split report.md's title and eval-compare's row; 5 went into config.json as a number
+        raise ConfigError(f"label must be a name on one line (printable text), got {label!r:.60}")
     if not isinstance(plots, bool):  # plots="no" drew them
         raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
     if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how

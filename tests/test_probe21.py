@@ -213,3 +213,21 @@ def test_a_validity_mask_with_nan_is_refused_not_read_as_observed(demo_arrays):
     r = bc.localize(query, bits, resolution=0.5, bounds=bounds, window=(50, 50, 550, 550),
                     query_valid=np.isfinite(seen))
     assert bc.as_query(query, valid=np.isfinite(seen)).valid[:, :100].sum() == 0 and r.ok
+
+
+@pytest.mark.parametrize("label", ["mine\nv2", "tab\there", "   ", 5])
+def test_evaluate_refuses_a_label_that_is_not_one_printable_line(small_dataset, tmp_path, label):
+    import bevclassic as bc
+
+    # "mine\nv2" split report.md's title ("# Evaluation: preset `mine" then "v2`") and eval-compare's row
+    with pytest.raises(ConfigError) as e:
+        bc.evaluate(small_dataset, tmp_path / "r", label=label, plots=False)
+    assert str(e.value) == f"label must be a name on one line (printable text), got {label!r}"
+    assert not (tmp_path / "r").exists()
+
+
+def test_evaluate_takes_a_label_with_spaces_and_unicode(small_dataset, tmp_path):
+    import bevclassic as bc
+
+    bc.evaluate(small_dataset, tmp_path / "r", label="ours v2 (β)", plots=False, limit=1)
+    assert (tmp_path / "r" / "report.md").read_text().splitlines()[0] == "# Evaluation: preset `ours v2 (β)`"
