@@ -789,6 +789,25 @@ class Dataset:
             self.check_query_shape(s, query_resolutions_m)
 
 
+def unread_classes_problem(classes: Sequence[str]) -> str | None:
+    """What declared ``classes`` that are none of :data:`~bevclassic.raster.CLASSES` mean (None when all are): the
+    built-in retrievers pick layers by those names and ignore any other. The format allows any names, so a dataset
+    of another tool's ("road", "crosswalk") was valid and every sample declined "query has no structure"."""
+    other = [c for c in classes if c not in CLASSES]
+    if not other:
+        return None
+    names = ", ".join(repr(c) for c in other)
+    known = ", ".join(CLASSES)
+    one = len(other) == 1
+    rename = ("rename it in dataset.json if it is one of those under another name" if one else
+              "rename them in dataset.json if they are those under other names")
+    if len(other) == len(classes):
+        return (f"none of the classes {names} is one bevclassic's retrievers read ({known}): the built-in presets "
+                f"decline every sample ('query has no structure'); {rename}")
+    return (f"{names} {'is' if one else 'are'} not among the classes bevclassic's retrievers read ({known}): they "
+            f"ignore {'its layer' if one else 'those layers'}; {rename}")
+
+
 def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool = False,
                      query_resolutions_m: Sequence[float] = ()) -> tuple[Dataset | None, list[str], dict]:
     """Check a dataset against format v1.
@@ -810,6 +829,9 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     samples_path = ds.root / "samples.jsonl"
     if not ds.samples:
         errors.append(str(DatasetError("no samples: the file holds no sample line", file=samples_path)))
+    unread = unread_classes_problem(ds.classes)
+    if unread:
+        warnings.append(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     maps: dict[str, MapFrame] = {}
     bad_maps: dict[str, list] = {}  # map -> [error, samples using it]
     present = {k: 0 for k in ("window", "pose", "query", "history", "context", "sensors", "query_valid")}

@@ -49,7 +49,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from ._io import FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, listing
-from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
+from .dataset import (DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions,
+                      unread_classes_problem)
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
 __all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",
@@ -492,6 +493,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     # in memory anyway, mapindex.MapIndexStore)
     from .mapindex import one_sample_map, samples_per_map
 
+    unread = unread_classes_problem(ds.classes)
+    if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
+        tell(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     uses = samples_per_map(ds.samples)
     saved = not all(one_sample_map(uses, m) for m in uses)
     unusable = _unusable_index_cache(ds) if map_indexed and saved else ""

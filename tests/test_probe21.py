@@ -231,3 +231,36 @@ def test_evaluate_takes_a_label_with_spaces_and_unicode(small_dataset, tmp_path)
 
     bc.evaluate(small_dataset, tmp_path / "r", label="ours v2 (β)", plots=False, limit=1)
     assert (tmp_path / "r" / "report.md").read_text().splitlines()[0] == "# Evaluation: preset `ours v2 (β)`"
+
+
+# --- dataset.json: classes under other names ------------------------------------------------------------
+def _with_classes(src: Path, dst: Path, classes: list[str]) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".cache"))
+    header = json.loads((dst / "dataset.json").read_text())
+    (dst / "dataset.json").write_text(json.dumps({**header, "classes": classes}))
+    return dst
+
+
+def test_classes_no_retriever_reads_are_warned_of_by_validate_and_eval(small_dataset, tmp_path):
+    import bevclassic as bc
+    from bevclassic.dataset import validate_dataset
+
+    # another tool's names for the six classes: "valid", then every sample declined "query has no structure"
+    d = _with_classes(small_dataset, tmp_path / "d", ["road", "xing", "sidewalk", "stopline", "parking", "lane"])
+    _, errors, summary = validate_dataset(d)
+    assert errors == []
+    expected = (f"{d / 'dataset.json'}, key 'classes': none of the classes 'road', 'xing', 'sidewalk', 'stopline', "
+                "'parking', 'lane' is one bevclassic's retrievers read (drivable_area, ped_crossing, walkway, "
+                "stop_line, carpark_area, divider): the built-in presets decline every sample ('query has no "
+                "structure'); rename them in dataset.json if they are those under other names")
+    assert summary["warnings"] == [expected]
+    run = bc.evaluate(d, tmp_path / "r", plots=False, limit=1)
+    assert run.notes[0] == expected and run.metrics["splits"]["overall"]["n_ok"] == 0
+    one = _with_classes(small_dataset, tmp_path / "d1", list(bc.CLASSES[:5]) + ["lane_line"])
+    assert validate_dataset(one)[2]["warnings"] == [
+        f"{one / 'dataset.json'}, key 'classes': 'lane_line' is not among the classes bevclassic's retrievers read "
+        "(drivable_area, ped_crossing, walkway, stop_line, carpark_area, divider): they ignore its layer; rename it "
+        "in dataset.json if it is one of those under another name"]
+    assert validate_dataset(small_dataset)[2]["warnings"] == []
