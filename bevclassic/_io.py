@@ -17,7 +17,7 @@ from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
-__all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "named_os_error", "check_out_dir",
+__all__ = ["load_json", "json_loads", "not_a_file", "atomic_write_bytes", "atomic_write_text", "named_os_error", "check_out_dir",
            "check_out_file",
            "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
@@ -37,13 +37,19 @@ def json_loads(text: str) -> Any:
     return json.loads(text, parse_int=_json_int)
 
 
+def not_a_file(path: str | Path, what: str = "file") -> str:
+    """Why ``path``, which is no file, cannot be read as ``what``: "<what> not found", or "is a folder, not a
+    <what>" (a folder where dataset.json, samples.jsonl or a map goes was said to be "not found")."""
+    return f"is a folder, not a {what}" if Path(path).is_dir() else f"{what} not found"
+
+
 def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError) -> Any:
     """Parse a JSON file; a missing file, malformed JSON or non-UTF-8 bytes raise ``error``
     naming the file (and the line for malformed JSON). ``what`` names the file in the
     not-found message ("map file", "nuScenes table" ...)."""
     path = Path(path)
     if not path.is_file():
-        raise error(f"{what} not found", file=path)
+        raise error(not_a_file(path, what), file=path)
     try:
         # utf-8-sig: a byte-order mark (some Windows editors write one) is not an error
         return json_loads(path.read_text(encoding="utf-8-sig"))

@@ -26,7 +26,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json, named_os_error
+from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json, named_os_error, not_a_file
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import GridSpecError, SearchGrid, grid_spec
@@ -98,7 +98,7 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
     """Yield (line number, parsed object) for each non-blank line; bad JSON names the line."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError("file not found", file=path)
+        raise DatasetError(not_a_file(path), file=path)
     with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
         cap = MAX_LINE_BYTES
         for i, raw in enumerate(iter(lambda: f.readline(cap + 1), b""), 1):
@@ -521,9 +521,9 @@ class Dataset:
         sidecar = self.resolve(str(Path(map_rel).with_suffix(".json")), key="map", line=line)
         src = dict(file=self.root / "samples.jsonl", line=line, key="map")
         if not png.is_file():
-            raise DatasetError(f"map raster not found: {png}", **src)
+            raise DatasetError(f"{not_a_file(png, 'map raster')}: {png}", **src)
         if not sidecar.is_file():
-            raise DatasetError(f"georeference sidecar not found: {sidecar}", **src)
+            raise DatasetError(f"{not_a_file(sidecar, 'georeference sidecar')}: {sidecar}", **src)
         d = load_json(sidecar, what="georeference sidecar", error=DatasetError)
         if not isinstance(d, Mapping):
             raise DatasetError("must be a JSON object", file=sidecar)
@@ -705,7 +705,7 @@ class Dataset:
         limit (header only)."""
         png = self.root / map_rel
         if not png.is_file():
-            raise DatasetError(f"map raster not found: {png}", file=png)
+            raise DatasetError(f"{not_a_file(png, 'map raster')}: {png}", file=png)
         w, h, depth, color = png_header(png)
         problem = bitmask_header_problem(depth, color)
         if problem:

@@ -205,7 +205,7 @@ PROBES = [
     ("bounds x_max < x_min", sidecar(bounds=[1300, 2000, 1000, 2200]), "validate", 1,
      ["town.json", "key 'bounds'", "x_max > x_min"]),
     ("bounds 3 numbers", sidecar(bounds=[0, 0, 1]), "validate", 1, ["town.json", "key 'bounds'"]),
-    ("map is a folder", sample(0, map="maps"), "validate", 1, [f"{S}:1", "key 'map'", "not found"]),
+    ("map is a folder", sample(0, map="maps"), "validate", 1, [f"{S}:1", "key 'map'", "is a folder, not a map raster"]),
     # samples.jsonl lines
     ("empty samples.jsonl", raw_samples(b""), "validate", 1, [S, "no samples"]),
     ("empty samples.jsonl, eval", raw_samples(b"\n\n"), "eval", 1, [S, "no samples"]),

@@ -264,3 +264,23 @@ def test_classes_no_retriever_reads_are_warned_of_by_validate_and_eval(small_dat
         "(drivable_area, ped_crossing, walkway, stop_line, carpark_area, divider): they ignore its layer; rename it "
         "in dataset.json if it is one of those under another name"]
     assert validate_dataset(small_dataset)[2]["warnings"] == []
+
+
+# --- a folder where a dataset's file goes --------------------------------------------------------------
+@pytest.mark.parametrize("rel, message", [
+    ("samples.jsonl", "{d}/samples.jsonl: is a folder, not a file"),
+    ("dataset.json", "{d}/dataset.json: is a folder, not a dataset header (every dataset needs one)"),
+    ("maps/town.png", "{d}/samples.jsonl:1, key 'map': is a folder, not a map raster: {d}/maps/town.png"),
+    ("maps/town.json", "{d}/samples.jsonl:1, key 'map': is a folder, not a georeference sidecar: {d}/maps/town.json"),
+])
+def test_a_folder_where_a_dataset_file_goes_is_said_to_be_one(small_dataset, tmp_path, rel, message):
+    import shutil
+
+    from bevclassic.dataset import validate_dataset
+
+    d = tmp_path / "d"
+    shutil.copytree(small_dataset, d, ignore=shutil.ignore_patterns(".cache"))
+    (d / rel).unlink()
+    (d / rel).mkdir()  # an unzip or a copy gone wrong: each was "... not found", of a path that is there
+    _, errors, _ = validate_dataset(d)
+    assert errors and errors[0].startswith(message.format(d=d))
