@@ -288,8 +288,9 @@ def p2m_tables(config: Mapping) -> dict[str, str]:
 
 
 def _is_run_folder(out: Path) -> bool:
-    try:
-        cfg = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
+    path = out / CONFIG_FILE
+    try:  # a plain file only: opening a FIFO there waited for a writer, for ever
+        cfg = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
         if isinstance(cfg, dict) and "localizer" in cfg and "dataset" in cfg:
             return True
     except (OSError, ValueError, RecursionError):  # RecursionError: a config.json nested thousands deep

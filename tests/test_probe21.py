@@ -284,3 +284,29 @@ def test_a_folder_where_a_dataset_file_goes_is_said_to_be_one(small_dataset, tmp
     (d / rel).mkdir()  # an unzip or a copy gone wrong: each was "... not found", of a path that is there
     _, errors, _ = validate_dataset(d)
     assert errors and errors[0].startswith(message.format(d=d))
+
+
+def test_a_fifo_named_config_json_in_the_run_folder_is_refused_not_waited_on(small_dataset, tmp_path):
+    import os
+
+    import bevclassic as bc
+
+    import threading
+
+    out = tmp_path / "r"
+    out.mkdir()
+    os.mkfifo(out / "config.json")
+    raised = []
+
+    def run():
+        try:
+            bc.evaluate(small_dataset, out, plots=False)
+        except InputError as e:
+            raised.append(str(e))
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(30)
+    if worker.is_alive():  # the run-folder check opened it to read it, and waited for a writer for ever
+        os.close(os.open(out / "config.json", os.O_WRONLY | os.O_NONBLOCK))  # let it go
+        pytest.fail("evaluate waited on the FIFO")
+    assert raised and raised[0].startswith(f"{out}: folder is not empty and is not a bevclassic run folder")
