@@ -226,8 +226,13 @@ class MapRaster:
         if layers.ndim != 3:
             raise ValueError(f"layers must be (C, H, W), got shape {layers.shape}")
         if layers.shape[1:] != self.frame.shape:
-            raise ValueError(f"layers shape {layers.shape[1:]} != frame shape {self.frame.shape} "
-                             f"for bounds {self.frame.bounds} at {self.frame.resolution} m/px")
+            (h, w), (fh, fw) = layers.shape[1:], self.frame.shape
+            x0, y0, x1, y1 = self.frame.bounds
+            # the sizes in 6 digits: a resolution of 1e-300 printed a frame shape of two 300-digit numbers
+            square = w and h and math.isclose((x1 - x0) / w, (y1 - y0) / h)
+            fits = f" (they fit those bounds at {(x1 - x0) / w:g} m/px)" if square else ""
+            raise ValueError(f"layers are {h} x {w} px, but bounds {self.frame.bounds} at "
+                             f"{self.frame.resolution:g} m/px make {fh:.6g} x {fw:.6g} px{fits}")
         object.__setattr__(self, "layers", layers.astype(bool, copy=False))
         object.__setattr__(self, "classes", _check_classes(self.classes, layers.shape[0]))
 

@@ -310,3 +310,22 @@ def test_a_fifo_named_config_json_in_the_run_folder_is_refused_not_waited_on(sma
         os.close(os.open(out / "config.json", os.O_WRONLY | os.O_NONBLOCK))  # let it go
         pytest.fail("evaluate waited on the FIFO")
     assert raised and raised[0].startswith(f"{out}: folder is not empty and is not a bevclassic run folder")
+
+
+@pytest.mark.parametrize("resolution, bounds, message", [
+    # "layers shape (1200, 1200) != frame shape (6000000...0, 6000000...0)": two 303-digit numbers
+    (1e-300, None, "layers are 1200 x 1200 px, but bounds (0.0, 0.0, 600.0, 600.0) at 1e-300 m/px make "
+                   "6e+302 x 6e+302 px (they fit those bounds at 0.5 m/px)"),
+    (0.5, [0, 0, 100, 100], "layers are 1200 x 1200 px, but bounds (0.0, 0.0, 100.0, 100.0) at 0.5 m/px make "
+                            "200 x 200 px (they fit those bounds at 0.0833333 m/px)"),
+    (0.5, [0, 0, 600, 300], "layers are 1200 x 1200 px, but bounds (0.0, 0.0, 600.0, 300.0) at 0.5 m/px make "
+                            "600 x 1200 px"),
+])
+def test_a_map_array_of_the_wrong_size_says_the_sizes_and_the_resolution_that_fits(demo_arrays, resolution, bounds,
+                                                                                   message):
+    import bevclassic as bc
+
+    bits, demo_bounds, _ = demo_arrays
+    with pytest.raises(ValueError) as e:
+        bc.as_map(bits, resolution=resolution, bounds=bounds or demo_bounds)
+    assert str(e.value) == message
