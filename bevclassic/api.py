@@ -34,7 +34,11 @@ def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
     arr = np.asarray(a)
     if arr.ndim == 2:
         if arr.dtype != np.uint8:
-            raise ValueError(f"{what}: a 2-D array must be a uint8 bitmask (bit i = class i), got {arr.dtype}")
+            # a nested list comes as int64: "got int64" named a type the caller never wrote
+            given = f"a {type(a).__name__} (read as {arr.dtype})" if not isinstance(a, np.ndarray) else arr.dtype
+            fits = arr.dtype.kind in "iu" and arr.size and 0 <= int(arr.min()) and int(arr.max()) <= 255
+            hint = "; its values are 0-255: np.asarray(a, np.uint8) if they are bitmasks" if fits else ""
+            raise ValueError(f"{what}: a 2-D array must be a uint8 bitmask (bit i = class i), got {given}{hint}")
         if len(classes) < 8 and np.any(arr >> len(classes)):  # decoding would drop them: a wrong class list
             raise ValueError(f"{what}: the bitmask sets bits above the {len(classes)} classes {tuple(classes)}")
         return decode_bitmask(arr, len(classes))

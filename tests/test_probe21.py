@@ -329,3 +329,20 @@ def test_a_map_array_of_the_wrong_size_says_the_sizes_and_the_resolution_that_fi
     with pytest.raises(ValueError) as e:
         bc.as_map(bits, resolution=resolution, bounds=bounds or demo_bounds)
     assert str(e.value) == message
+
+
+@pytest.mark.parametrize("convert, message", [
+    (lambda q: q.tolist(), "query: a 2-D array must be a uint8 bitmask (bit i = class i), got a list (read as int64); "
+                           "its values are 0-255: np.asarray(a, np.uint8) if they are bitmasks"),
+    (lambda q: q.astype(np.int32), "query: a 2-D array must be a uint8 bitmask (bit i = class i), got int32; its "
+                                   "values are 0-255: np.asarray(a, np.uint8) if they are bitmasks"),
+    # a 16-bit PNG scales the bitmask: no conversion is offered
+    (lambda q: q.astype(np.uint16) * 257, "query: a 2-D array must be a uint8 bitmask (bit i = class i), got uint16"),
+])
+def test_a_bitmask_of_another_integer_type_says_what_it_was(demo_arrays, convert, message):
+    import bevclassic as bc
+
+    bits, bounds, query = demo_arrays
+    with pytest.raises(ValueError) as e:  # a list: "got int64", a type the caller never wrote
+        bc.localize(convert(query), bits, resolution=0.5, bounds=bounds, window=(50, 50, 550, 550))
+    assert str(e.value) == message
