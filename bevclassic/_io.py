@@ -521,6 +521,27 @@ class FolderLock:
                     f"another host cannot be checked from here; if that run is still going, stop one of them")
         return f"took over the stale lock of {_describe(self.took_over)} (that process is gone)"
 
+    def check(self) -> None:
+        """Raise :class:`FolderLockedError` when the lock file is no longer the one this lock holds: removed
+        or replaced while the run went on (``rm run.lock``, as other tools' stale locks are cleared). A second
+        run then locked a new file, both wrote into the folder, and every later read of its predictions failed
+        on the ids written twice."""
+        if self._fd is None:
+            return
+        mine = os.fstat(self._fd)
+        try:
+            there = os.stat(self.path)
+        except FileNotFoundError:
+            there = None
+        if there is not None and (there.st_ino, there.st_dev) == (mine.st_ino, mine.st_dev):
+            return
+        holder = lock_holder(self.path) if there is not None else None
+        now = f"; {_describe(holder)} holds the new one" if holder else ""
+        raise FolderLockedError(f"{self.path} was removed or replaced while this run held it{now}: stopped so that "
+                                f"two runs do not write into one folder (finished work is kept; a lock file needs no "
+                                f"removing: the next run takes over the lock of a command that stopped)",
+                                holder or {})
+
     def release(self) -> None:
         if self._fd is None:
             return

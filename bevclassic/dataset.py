@@ -22,7 +22,7 @@ import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -1318,15 +1318,19 @@ class PredictionWriter:
     at most the line being written (which :func:`read_predictions` repairs). ``digests``
     ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`."""
 
-    def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None):
+    def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None,
+                 guard: Callable[[], None] | None = None):
         self.path = Path(path)
         self.digests = digests or {}
+        self.guard = guard  # called before each line: raises when this writer may no longer write (a lost lock)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True)
                                             if self.path.exists() else {})
         self._f = open(self.path, "a", encoding="utf-8")
 
     def write(self, pred: Prediction) -> None:
+        if self.guard is not None:
+            self.guard()
         if pred.id in self.digests:
             pred = replace(pred, extra={**pred.extra, DIGEST_KEY: self.digests[pred.id]})
         try:

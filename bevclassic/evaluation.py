@@ -558,7 +558,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
             if retry or changed:
                 _drop_lines(pred_path, retry | changed)
 
-        writer = PredictionWriter(pred_path, digests=digests)
+        writer = PredictionWriter(pred_path, digests=digests, guard=lock.check)
         t0 = time.perf_counter()
         try:
             done = {k for k in writer.done if k in wanted}

@@ -346,3 +346,23 @@ def test_a_bitmask_of_another_integer_type_says_what_it_was(demo_arrays, convert
     with pytest.raises(ValueError) as e:  # a list: "got int64", a type the caller never wrote
         bc.localize(convert(query), bits, resolution=0.5, bounds=bounds, window=(50, 50, 550, 550))
     assert str(e.value) == message
+
+
+# --- concurrency: run.lock removed while the run goes on ----------------------------------------------
+def test_a_run_whose_lock_file_is_removed_stops_before_a_second_run_can_write_beside_it(small_dataset, tmp_path):
+    import bevclassic as bc
+    from bevclassic._io import FolderLockedError
+
+    out = tmp_path / "r"
+
+    def remove_lock(pred):  # `rm r/run.lock`, as other tools' stale locks are cleared, while the run goes on
+        (out / "run.lock").unlink(missing_ok=True)
+    # it went on: a second eval then locked a new run.lock, both appended, and every read of the folder's
+    # predictions failed on the ids written twice ("duplicate id ...: two runs wrote into one folder?")
+    with pytest.raises(FolderLockedError) as e:
+        bc.evaluate(small_dataset, out, plots=False, on_result=remove_lock)
+    assert str(e.value).startswith(f"{out / 'run.lock'} was removed or replaced while this run held it: stopped so "
+                                   "that two runs do not write into one folder")
+    assert len((out / "predictions.jsonl").read_text().splitlines()) == 1
+    run = bc.evaluate(small_dataset, out, plots=False)  # the next run resumes the folder
+    assert (run.new, run.skipped) == (2, 1)
