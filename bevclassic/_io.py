@@ -17,9 +17,8 @@ from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
-__all__ = ["load_json", "json_loads", "not_a_file", "atomic_write_bytes", "atomic_write_text", "named_os_error", "check_out_dir",
-           "check_out_file",
-           "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
+__all__ = ["load_json", "json_loads", "not_a_file", "atomic_write_bytes", "atomic_write_text", "named_os_error",
+           "check_out_dir", "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
 
 def _json_int(text: str) -> int | float:

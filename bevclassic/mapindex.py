@@ -98,7 +98,8 @@ def _files_hash(png: Path, sidecar: Path):
         h.update(part.read_bytes() if part.is_file() else b"<none>")
         h.update(b"\0")
     settled = time.time_ns() - int(_RACY_S * 1e9)
-    if (_signature(png), _signature(sidecar)) == sig and all(x is None or x[1] < settled and x[2] < settled for x in sig):
+    settled_sig = all(x is None or x[1] < settled and x[2] < settled for x in sig)
+    if (_signature(png), _signature(sidecar)) == sig and settled_sig:
         # not rewritten while it was read, and older than a clock tick of any file system
         _FILE_HASHES.pop(key, None)
         _FILE_HASHES[key] = (sig, h.copy())
