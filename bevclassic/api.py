@@ -92,7 +92,7 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, 
                              "an array (build the BEVRaster with valid=...)")
         return query
     layers = _layers(query, classes, "query").astype(np.float32)
-    res = 0.5 if resolution is None else float(resolution)
+    res = 0.5 if resolution is None else resolution  # checked by the frame: float("0.5") took a string
     return BEVRaster(layers, tuple(classes), EgoFrame(layers.shape[1:], res), valid)
 
 
@@ -122,7 +122,7 @@ def as_map(map_raster: MapRaster | np.ndarray, *, resolution: float | None = Non
         raise ValueError("a map given as an array needs its resolution (m/px) and bounds "
                          "(x_min, y_min, x_max, y_max)")
     layers = _layers(map_raster, classes, "map").astype(bool)
-    return MapRaster(layers, tuple(classes), MapFrame(four_numbers(bounds, "bounds"), float(resolution)))
+    return MapRaster(layers, tuple(classes), MapFrame(four_numbers(bounds, "bounds"), resolution))
 
 
 def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, *,

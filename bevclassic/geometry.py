@@ -193,7 +193,9 @@ def four_numbers(v, what: str) -> tuple[float, float, float, float]:
 
 
 def _check_res(resolution: float) -> float:
-    if not (isinstance(resolution, (int, float)) and math.isfinite(resolution) and resolution > 0):
+    # numbers.Real: numpy's float32 / int64 too; a string ("0.5") or a bool is no resolution
+    if not (isinstance(resolution, numbers.Real) and not isinstance(resolution, bool) and math.isfinite(resolution)
+            and resolution > 0):
         raise ValueError(f"resolution must be a positive finite number, got {resolution!r}")
     return float(resolution)
 

@@ -366,3 +366,23 @@ def test_a_run_whose_lock_file_is_removed_stops_before_a_second_run_can_write_be
     assert len((out / "predictions.jsonl").read_text().splitlines()) == 1
     run = bc.evaluate(small_dataset, out, plots=False)  # the next run resumes the folder
     assert (run.new, run.skipped) == (2, 1)
+
+
+@pytest.mark.parametrize("kwargs", [{"query_resolution": "0.5"}, {"resolution": "0.5"}, {"query_resolution": True}])
+def test_a_resolution_given_as_text_or_a_bool_is_refused(demo_arrays, kwargs):
+    import bevclassic as bc
+
+    bits, bounds, query = demo_arrays
+    args = {"resolution": 0.5, "bounds": bounds, "window": (50, 50, 550, 550), **kwargs}
+    with pytest.raises(ValueError) as e:  # float("0.5") took the text, unlike every number of the format
+        bc.localize(query, bits, **args)
+    assert str(e.value) == f"resolution must be a positive finite number, got {next(iter(kwargs.values()))!r}"
+
+
+def test_a_resolution_of_a_numpy_type_still_localizes(demo_arrays):
+    import bevclassic as bc
+
+    bits, bounds, query = demo_arrays
+    r = bc.localize(query, bits, resolution=np.float32(0.5), bounds=bounds, window=(50, 50, 550, 550),
+                    query_resolution=np.float64(0.5))
+    assert r.ok and r.pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 0.5
