@@ -18,7 +18,8 @@ from typing import Any, Sequence
 from .errors import BevError, InputError
 
 __all__ = ["load_json", "json_loads", "not_a_file", "atomic_write_bytes", "atomic_write_text", "named_os_error",
-           "check_out_dir", "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
+           "check_not_empty", "empty_path_message", "check_out_dir", "check_out_file", "FolderLock",
+           "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
 
 def _json_int(text: str) -> int | float:
@@ -185,10 +186,22 @@ def dangling_link(path: Path) -> str:
     return ""
 
 
+def empty_path_message(what: str) -> str:
+    return f"{what}: an empty path (an unset variable in a script?)"
+
+
+def check_not_empty(path: str | Path, what: str) -> None:
+    """Refuse a path given as an empty (or blank) string: ``Path("")`` is the working folder, so a script's
+    unset variable wrote a run there, or read it as a dataset."""
+    if isinstance(path, str) and not path.strip():
+        raise InputError(empty_path_message(what))
+
+
 def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be a writable output folder: an existing
     folder we can create files in, or a path whose nearest existing parent is one.
     Raises :class:`InputError` naming the path (nothing is created)."""
+    check_not_empty(path, option)
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{option} must be a folder, but this is a file", file=path)
@@ -323,6 +336,7 @@ def first_spellings(paths: Sequence[str | Path]) -> list[int]:
 def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be written as a file: not a folder, and its
     folder (or the nearest existing parent of it) writable. Raises :class:`InputError`."""
+    check_not_empty(path, option)
     path = Path(path)
     if path.is_dir():
         raise InputError(f"{option} must be a file path, but this is a folder", file=path)

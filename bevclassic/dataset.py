@@ -26,7 +26,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json, named_os_error, not_a_file
+from ._io import (WRITE_LOCK, check_not_empty, entries_besides_locks, json_loads, listing, load_json, named_os_error,
+                  not_a_file)
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import GridSpecError, SearchGrid, grid_spec
@@ -387,6 +388,7 @@ class Dataset:
     """
 
     def __init__(self, root: str | Path, *, allow_outside: bool = False):
+        check_not_empty(root, "dataset")
         self.root = Path(root)
         if self.root.is_file():  # Dataset("d/dataset.json"), or a samples.jsonl path
             raise DatasetError(f"is a file; a dataset is its folder ({self.root.parent})", file=self.root)

@@ -386,3 +386,34 @@ def test_a_resolution_of_a_numpy_type_still_localizes(demo_arrays):
     r = bc.localize(query, bits, resolution=np.float32(0.5), bounds=bounds, window=(50, 50, 550, 550),
                     query_resolution=np.float64(0.5))
     assert r.ok and r.pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 0.5
+
+
+# --- an empty path: a script's unset variable ----------------------------------------------------------
+@pytest.mark.parametrize("argv, name", [
+    (["eval", "DATASET", "--out", ""], "--out"),          # wrote a run into the working folder
+    (["eval", "DATASET", "--out", "OUT", "--preset", ""], "--preset"),  # ran the default preset
+    (["validate", " "], "dataset"),                       # validated the working folder
+    (["index", "DATASET", "--out", ""], "--out"),         # taken as not given: the dataset's own cache
+    (["presets", "--write", ""], "--write"),              # taken as not given: the list printed
+    (["eval-compare", "OUT", ""], "runs"),                # "metrics.json: not an eval run folder"
+])
+def test_an_empty_path_argument_is_a_usage_error(small_dataset, tmp_path, monkeypatch, capsys, argv, name):
+    from bevclassic.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    argv = [str(small_dataset) if a == "DATASET" else str(tmp_path / "r") if a == "OUT" else a for a in argv]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.endswith(f"error: argument {name}: an empty path (an unset variable in a "
+                                            "script?)\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_api_refuses_an_empty_path_too(small_dataset, tmp_path, monkeypatch):
+    import bevclassic as bc
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(InputError, match=r"^out: an empty path \(an unset variable in a script\?\)$"):
+        bc.evaluate(small_dataset, "")
+    with pytest.raises(InputError, match=r"^dataset: an empty path"):
+        bc.Dataset("")
+    assert list(tmp_path.iterdir()) == []

@@ -129,6 +129,31 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: the arguments of every command that name a file or folder
+_PATH_ARGUMENTS = {"out", "dataset", "datasets", "preset", "runs", "source", "target", "val", "write",
+                   "backbone_weights", "logdir", "map", "dataroot"}
+
+
+def _empty_path_argument(parser: argparse.ArgumentParser, args) -> str | None:
+    """The name of a path argument given as an empty (or blank) string, as its command spells it, or None.
+    "" is the working folder to ``Path``: ``eval --out ""`` wrote a run there, ``--preset ""`` ran the default,
+    ``index --out ""`` and ``presets --write ""`` were taken as not given."""
+    def actions(p):
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for sub in a.choices.values():
+                    yield from actions(sub)
+            else:
+                yield a
+    names = {a.dest: (a.option_strings[0] if a.option_strings else a.dest) for a in actions(parser)}
+    for dest in sorted(_PATH_ARGUMENTS & set(vars(args))):
+        value = getattr(args, dest)
+        values = value if isinstance(value, list) else [value]
+        if any(isinstance(v, str) and not v.strip() for v in values):
+            return names.get(dest, dest)
+    return None
+
+
 class Terminated(BaseException):
     """SIGTERM arrived (``timeout``, a batch scheduler): unwinds like KeyboardInterrupt."""
 
@@ -194,6 +219,11 @@ def main(argv: list[str] | None = None) -> int:
         if _asks_json(argv):
             _json_error("no command given", 2)
         return 2
+    empty = _empty_path_argument(parser, args)
+    if empty:  # `--out "$OUT"` with OUT unset: "" is the working folder to every path call
+        from .._io import empty_path_message
+
+        return failed(args, empty_path_message(f"argument {empty}"), 2)
     module = importlib.import_module(args._module)
     previous = None
     try:
