@@ -155,7 +155,9 @@ def write_mirror(folder: str | Path, *, overwrite: bool = False) -> list[Path]:
     A file there that holds something else (a preset the user edited, as the mirror invites, or a file of
     theirs of that name) is replaced only with ``overwrite``: without it, nothing is written and
     :class:`~bevclassic.errors.ConfigError` names the files. A file that already holds the preset is left."""
-    folder = Path(folder)
+    from ._io import atomic_write_text, check_out_dir
+
+    folder = check_out_dir(folder, option="--write")  # a file there was "File exists: FILE"
     texts = {folder / f"{name}.json": json.dumps(cfg, indent=2) + "\n" for name, cfg in PRESETS.items()}
     if not overwrite:
         kept = []
@@ -177,6 +179,6 @@ def write_mirror(folder: str | Path, *, overwrite: bool = False) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     out = []
     for p, text in texts.items():
-        p.write_text(text, encoding="utf-8")
+        atomic_write_text(p, text)  # whole or not at all; a full disk names the file
         out.append(p)
     return out

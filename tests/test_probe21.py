@@ -417,3 +417,16 @@ def test_the_api_refuses_an_empty_path_too(small_dataset, tmp_path, monkeypatch)
     with pytest.raises(InputError, match=r"^dataset: an empty path"):
         bc.Dataset("")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_presets_write_to_a_file_says_it_is_one(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine\n")
+    assert main(["presets", "--write", str(notes)]) == 1  # was "File exists: notes.txt"
+    assert capsys.readouterr().err == f"bevclassic presets: error: {notes}: --write must be a folder, but this is a file\n"
+    assert notes.read_text() == "mine\n"
+    assert main(["presets", "--write", str(tmp_path / "pw")]) == 0
+    assert json.loads((tmp_path / "pw" / "fast.json").read_text())["retriever"]["name"] == "pyramid"
+    assert not list((tmp_path / "pw").glob(".*"))  # written whole: no temp file left
