@@ -425,7 +425,8 @@ def test_presets_write_to_a_file_says_it_is_one(tmp_path, capsys):
     notes = tmp_path / "notes.txt"
     notes.write_text("mine\n")
     assert main(["presets", "--write", str(notes)]) == 1  # was "File exists: notes.txt"
-    assert capsys.readouterr().err == f"bevclassic presets: error: {notes}: --write must be a folder, but this is a file\n"
+    err = capsys.readouterr().err
+    assert err == f"bevclassic presets: error: {notes}: --write must be a folder, but this is a file\n"
     assert notes.read_text() == "mine\n"
     assert main(["presets", "--write", str(tmp_path / "pw")]) == 0
     assert json.loads((tmp_path / "pw" / "fast.json").read_text())["retriever"]["name"] == "pyramid"
