@@ -26,8 +26,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import (WRITE_LOCK, check_not_empty, entries_besides_locks, json_loads, listing, load_json, named_os_error,
-                  not_a_file)
+from ._io import (WRITE_LOCK, atomic_write_text, check_not_empty, entries_besides_locks, json_loads, listing, load_json,
+                  named_os_error, not_a_file)
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import GridSpecError, SearchGrid, grid_spec
@@ -1037,7 +1037,7 @@ class DatasetWriter:
             # an old samples.jsonl goes first: beside maps and queries being rewritten it would be read
             # as a finished dataset if this build stops halfway
             (self.root / "samples.jsonl").unlink(missing_ok=True)
-            (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
+            atomic_write_text(self.root / "dataset.json", json.dumps(head, indent=2) + "\n")
             self._f = open(self.root / PARTIAL_SAMPLES, "w", encoding="utf-8")
         except BaseException:
             self._release()
@@ -1086,7 +1086,7 @@ class DatasetWriter:
         rel = f"maps/{name}.png"
         write_bitmask_png(self.root / rel, raster.layers)
         side = {"resolution_m": raster.resolution, "bounds": list(raster.bounds)}
-        (self.root / rel).with_suffix(".json").write_text(json.dumps(side) + "\n")
+        atomic_write_text((self.root / rel).with_suffix(".json"), json.dumps(side) + "\n")
         self._map_bounds[rel] = tuple(float(v) for v in raster.bounds)
         return rel
 
@@ -1118,8 +1118,11 @@ class DatasetWriter:
                 except ValueError as e:
                     raise ValueError(f"sample {d['id']!r}: {e}") from None
         self._ids.add(d["id"])
-        self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
-        self._f.flush()
+        try:
+            self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
+            self._f.flush()
+        except OSError as e:  # a full disk said only "No space left on device"
+            raise named_os_error(e, self.root / PARTIAL_SAMPLES, " (the dataset is unfinished: run it again)") from None
 
     def close(self) -> None:
         """Finish the dataset: ``samples.jsonl`` appears (complete) only now."""

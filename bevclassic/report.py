@@ -163,10 +163,12 @@ def _integrity_lines(metrics: Mapping, pictures: Sequence[str] = ()) -> list[str
 
 def write_report(path: str | Path, metrics: Mapping, *, config: Mapping, label: str, dataset: str,
                  pictures: Sequence[str] = ()) -> Path:
+    from ._io import atomic_write_text
+
     path = Path(path)
     metrics = {**metrics, "grid": run_grid(metrics, dataset)}  # the cells' size, beside the paper's 50 m
-    path.write_text(render_report(metrics, config=config, label=label, dataset=dataset,
-                                  pictures=pictures), encoding="utf-8")
+    # whole or not at all: a full disk said "No space left on device" without the file, and left a torn report
+    atomic_write_text(path, render_report(metrics, config=config, label=label, dataset=dataset, pictures=pictures))
     return path
 
 

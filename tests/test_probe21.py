@@ -431,3 +431,38 @@ def test_presets_write_to_a_file_says_it_is_one(tmp_path, capsys):
     assert main(["presets", "--write", str(tmp_path / "pw")]) == 0
     assert json.loads((tmp_path / "pw" / "fast.json").read_text())["retriever"]["name"] == "pyramid"
     assert not list((tmp_path / "pw").glob(".*"))  # written whole: no temp file left
+
+
+_WRITE_REPORT = """
+import json, resource, sys
+from pathlib import Path
+from bevclassic.report import write_report
+
+out = Path(sys.argv[1])
+metrics = json.loads((out / "metrics.json").read_text())
+config = json.loads((out / "config.json").read_text())["localizer"]
+resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024))
+try:
+    write_report(out / "report.md", metrics, config=config, label="fast", dataset=sys.argv[2])
+except OSError as e:
+    print("OSError", e)
+"""
+
+
+def test_a_report_that_does_not_fit_names_itself_and_keeps_the_old_one(small_dataset, tmp_path):
+    import os
+    import subprocess
+
+    import bevclassic as bc
+
+    out = tmp_path / "r"
+    bc.evaluate(small_dataset, out, plots=False)
+    before = (out / "report.md").read_text()
+    assert len(before) > 1024
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, "-c", _WRITE_REPORT, str(out), str(small_dataset)], capture_output=True,
+                          text=True, env=env, timeout=120)
+    # was "OSError [Errno 27] File too large" and report.md cut at 1024 bytes
+    assert done.stdout.strip() == (f"OSError [Errno 27] File too large (the file there, if any, is unchanged): "
+                                   f"'{out / 'report.md'}'"), done.stderr
+    assert (out / "report.md").read_text() == before

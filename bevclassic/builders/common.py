@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._io import atomic_write_text
 from ..dataset import DatasetWriter
 from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
@@ -100,9 +101,7 @@ class MapStore:
         side["frame"] = self.vmap.frame
         if self.vmap.projection is not None:
             side["projection"] = self.vmap.projection.to_json()
-        tmp = side_path.with_name(side_path.name + ".tmp")
-        tmp.write_text(json.dumps(side) + "\n")
-        tmp.replace(side_path)
+        atomic_write_text(side_path, json.dumps(side) + "\n")
         return rel
 
     def query(self, pose: Pose2D, frame: EgoFrame) -> BEVRaster:
