@@ -139,8 +139,8 @@ def _atomic_write(path: Path, data: bytes, sync: bool) -> None:
         raise
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
+def atomic_write_text(path: str | Path, text: str, *, sync: bool = True) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"), sync=sync)
 
 
 # --- output paths ---------------------------------------------------------------------------

@@ -1086,7 +1086,8 @@ class DatasetWriter:
         rel = f"maps/{name}.png"
         write_bitmask_png(self.root / rel, raster.layers)
         side = {"resolution_m": raster.resolution, "bounds": list(raster.bounds)}
-        atomic_write_text((self.root / rel).with_suffix(".json"), json.dumps(side) + "\n")
+        # as its PNG, without fsync: a dataset of a map per sample writes thousands
+        atomic_write_text((self.root / rel).with_suffix(".json"), json.dumps(side) + "\n", sync=False)
         self._map_bounds[rel] = tuple(float(v) for v in raster.bounds)
         return rel
 
