@@ -466,3 +466,13 @@ def test_a_report_that_does_not_fit_names_itself_and_keeps_the_old_one(small_dat
     assert done.stdout.strip() == (f"OSError [Errno 27] File too large (the file there, if any, is unchanged): "
                                    f"'{out / 'report.md'}'"), done.stderr
     assert (out / "report.md").read_text() == before
+
+
+def test_a_builder_s_record_that_does_not_fit_names_itself(tmp_path):
+    geojson = Path(__file__).resolve().parents[1] / "maps" / "demo_town.geojson"
+    out = tmp_path / "d"
+    # dataset.json (200 bytes) fits, from_map.json (about 400) does not: "File too large", a record cut at 300 bytes
+    done = _limited_run(["dataset", "from-map", str(geojson), "--samples", "1", "--out", str(out)], 300)
+    assert done.returncode == 1
+    assert f"File too large (the file there, if any, is unchanged): {out / 'from_map.json'}" in done.stderr
+    assert not (out / "from_map.json").exists()

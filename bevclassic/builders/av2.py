@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from .._io import load_json
+from .._io import atomic_write_text, load_json
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
 from ..geometry import QUERY_M, EgoFrame, Pose2D
@@ -128,7 +128,7 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
     with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite,
                        allow_outside_paths=not copy_sensors) as w:  # symlinked sensors
         store = MapStore(w, vmap, name=log, resolution=resolution, window_m=window_m, mode="shared")
-        (out / "av2.json").write_text(json.dumps({
+        atomic_write_text(out / "av2.json", json.dumps({
             "generator": "bevclassic.builders.build_av2", "log": str(logdir), "map": str(maps[0]),
             "seed": seed, "lidar": lidar, "resolution": resolution, "window_m": window_m,
             "max_offset_m": max_offset_m, "query_m": query_m, "history": history}, indent=2) + "\n")

@@ -20,6 +20,7 @@ import json
 from pathlib import Path
 from typing import Callable
 
+from .._io import atomic_write_text
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, check_raster_size, positive_finite
@@ -71,7 +72,7 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
         store = MapStore(w, vmap, name=name, resolution=resolution, window_m=window_m, mode=map_mode)
         sampler = RoadSampler(vmap, bounds=store.bounds, resolution=resolution)
-        (out / "from_map.json").write_text(json.dumps({
+        atomic_write_text(out / "from_map.json", json.dumps({
             "generator": "bevclassic.builders.build_from_map", "map": vmap.source, "map_frame": vmap.frame,
             "map_bounds": list(store.bounds), "map_mode": store.mode, "seed": seed, "samples": samples,
             "level": lv.name, "resolution": resolution, "window_m": window_m, "max_offset_m": max_offset_m,

@@ -29,7 +29,7 @@ from typing import Callable
 
 import numpy as np
 
-from .._io import load_json
+from .._io import atomic_write_text, load_json
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
 from ..geometry import QUERY_M, EgoFrame, Pose2D
@@ -175,7 +175,7 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
     cur_loc, store = None, None
     with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite,
                        allow_outside_paths=not copy_sensors) as w:  # symlinked sensors
-        (out / "nuscenes.json").write_text(json.dumps({
+        atomic_write_text(out / "nuscenes.json", json.dumps({
             "generator": "bevclassic.builders.build_nuscenes", "dataroot": str(dataroot), "version": version,
             "split": split, "scenes": names, "seed": seed, "resolution": resolution, "window_m": window_m,
             "max_offset_m": max_offset_m, "query_m": query_m, "history": history, "gt_query": gt_query,
