@@ -368,6 +368,13 @@ class UnknownSampleError(DatasetError, KeyError):
 
 
 # --- reader ----------------------------------------------------------------------------
+def _check_sample(sample) -> None:
+    """A :class:`Sample` where one goes: an id there was "'str' object has no attribute 'query'"."""
+    if not isinstance(sample, Sample):
+        hint = f" (ds[{sample!r:.60}] is that sample)" if isinstance(sample, str) else ""
+        raise TypeError(f"expected a Sample{hint}, got {type(sample).__name__} {sample!r:.60}")
+
+
 class Dataset:
     """A dataset in format v1, opened lazily: rasters load on demand.
 
@@ -553,6 +560,7 @@ class Dataset:
         return m
 
     def window_bounds(self, sample: Sample) -> tuple[float, float, float, float]:
+        _check_sample(sample)
         frame = self.map_frame(sample.map, sample=sample)
         if sample.window is None:
             return frame.bounds
@@ -643,6 +651,7 @@ class Dataset:
         return BEVRaster(layers.astype(np.float32), self.classes, frame, valid)
 
     def load_query(self, sample: Sample) -> BEVRaster:
+        _check_sample(sample)
         if sample.query is None:
             raise DatasetError("sample has no 'query' raster (build one from its sensors)",
                                file=self.root / "samples.jsonl", line=sample.line, key="query")
@@ -656,6 +665,7 @@ class Dataset:
     def iter_history(self, sample: Sample, *, last: int | None = None) -> Iterator[tuple[int, BEVRaster, Pose2D]]:
         """(index in ``history``, raster, rel_pose) of each earlier frame, oldest first, decoded one at a time
         (validate held all of a sample's frames at once: 1.1 GB for 1000 of them)."""
+        _check_sample(sample)
         first = 0 if last is None else max(len(sample.history) - last, 0)
         shape = self._png_shape(sample.query, sample, "query") if sample.query is not None else None
         for j, h in enumerate(sample.history):
@@ -680,6 +690,7 @@ class Dataset:
         line (not its line number), dataset.json's grid and classes, and the size and modification
         time of every file it names (and of the map's sidecar). Stats only, no file is read: a run resumes a prediction
         only while this is unchanged (a dataset rewritten in place keeps its ids)."""
+        _check_sample(sample)
         import hashlib
 
         h = hashlib.sha1(json.dumps(sample.to_dict(), sort_keys=True, separators=(",", ":"), default=str).encode())

@@ -476,3 +476,15 @@ def test_a_builder_s_record_that_does_not_fit_names_itself(tmp_path):
     assert done.returncode == 1
     assert f"File too large (the file there, if any, is unchanged): {out / 'from_map.json'}" in done.stderr
     assert not (out / "from_map.json").exists()
+
+
+@pytest.mark.parametrize("method", ["load_query", "load_window", "grid", "window_bounds", "digest", "load_history"])
+def test_a_dataset_method_given_a_sample_id_says_how_to_get_the_sample(small_dataset, method):
+    import bevclassic as bc
+
+    ds = bc.Dataset(small_dataset)
+    sid = ds.samples[0].id
+    with pytest.raises(TypeError) as e:  # "'str' object has no attribute 'query'"
+        getattr(ds, method)(sid)
+    assert str(e.value) == f"expected a Sample (ds[{sid!r}] is that sample), got str {sid!r}"
+    assert getattr(ds, method)(ds[sid]) is not None
