@@ -460,6 +460,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
         raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
                           f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")
+    if isinstance(config, os.PathLike):  # a preset file: "expected a mapping of options, got PosixPath(...)"
+        raise ConfigError(f"config must be a mapping of localizer options, got the path {str(config)!r}; a "
+                          f"preset file is bevclassic.presets.resolve({str(config)!r})[1]")
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
     label = label or _preset_named(cfg) or "custom"
     from .mapindex import supports_map_index

@@ -488,3 +488,15 @@ def test_a_dataset_method_given_a_sample_id_says_how_to_get_the_sample(small_dat
         getattr(ds, method)(sid)
     assert str(e.value) == f"expected a Sample (ds[{sid!r}] is that sample), got str {sid!r}"
     assert getattr(ds, method)(ds[sid]) is not None
+
+
+def test_evaluate_given_a_preset_file_path_says_how_to_read_it(small_dataset, tmp_path):
+    import bevclassic as bc
+    from bevclassic.presets import resolve
+
+    preset = Path(__file__).resolve().parents[1] / "eval" / "presets" / "fast.json"
+    with pytest.raises(ConfigError) as e:  # "localizer: expected a mapping of options, got PosixPath('...')"
+        bc.evaluate(small_dataset, tmp_path / "r", preset, plots=False)
+    assert str(e.value) == (f"config must be a mapping of localizer options, got the path {str(preset)!r}; a preset "
+                            f"file is bevclassic.presets.resolve({str(preset)!r})[1]")
+    assert bc.evaluate(small_dataset, tmp_path / "r", resolve(str(preset))[1], plots=False, limit=1).new == 1
