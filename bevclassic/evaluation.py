@@ -417,7 +417,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         preset's name without ``config``, else "custom").
     workers : processes; 1 runs in this process. At most the CPUs available (more are
         capped, with a note).
-    limit : only the first ``limit`` samples of samples.jsonl.
+    limit : only the first ``limit`` samples of samples.jsonl (>= 1; None: every sample).
     plots : write the PNG plots (needs matplotlib).
     on_result : called with each new prediction as it is written (progress bars).
     on_start : called once with (samples to run now, samples already done).
@@ -471,8 +471,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     retriever = (given if given is not None else Localizer(cfg)).retriever
     map_indexed = supports_map_index(retriever)
     # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 0):
-        raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
+    # >= 1, as the CLI's --limit: 0 wrote a report of dashes and said nothing
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 1):
+        raise ConfigError(f"limit must be a whole number >= 1 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
     limit = None if limit is None else int(limit)

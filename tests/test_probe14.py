@@ -207,7 +207,7 @@ def test_evaluate_limit_must_be_a_whole_number(tmp_path):
     ds = _planted(tmp_path, n=2)
     # before: 1.5 -> "TypeError: slice indices must be integers"; True ran one sample as limit=1
     for bad in (1.5, True, "2", -1):
-        with pytest.raises(ConfigError, match=r"limit must be a whole number >= 0"):
+        with pytest.raises(ConfigError, match=r"limit must be a whole number >= 1"):
             E.evaluate(ds, tmp_path / "run", TEST_CONFIG, limit=bad, plots=False)
     assert not (tmp_path / "run").exists()
 

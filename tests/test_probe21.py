@@ -500,3 +500,13 @@ def test_evaluate_given_a_preset_file_path_says_how_to_read_it(small_dataset, tm
     assert str(e.value) == (f"config must be a mapping of localizer options, got the path {str(preset)!r}; a preset "
                             f"file is bevclassic.presets.resolve({str(preset)!r})[1]")
     assert bc.evaluate(small_dataset, tmp_path / "r", resolve(str(preset))[1], plots=False, limit=1).new == 1
+
+
+def test_evaluate_refuses_a_limit_of_zero_as_the_cli_does(small_dataset, tmp_path):
+    import bevclassic as bc
+
+    # a run of no sample: a report of dashes, no word (the CLI's --limit 0 was refused already)
+    with pytest.raises(ConfigError) as e:
+        bc.evaluate(small_dataset, tmp_path / "r", limit=0, plots=False)
+    assert str(e.value) == "limit must be a whole number >= 1 (or None: every sample), got 0"
+    assert not (tmp_path / "r").exists()
