@@ -246,7 +246,9 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
         return
     entries = entries_besides_locks(path)
     if entries:
-        raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {listing(entries)}); "
+        # a folder or FIFO of the marker's name was "no bundle.json; it holds bundle.json"
+        no = f"{marker} is not a file" if (path / marker).exists() else f"no {marker}"
+        raise InputError(f"folder is not empty and is not a {what} ({no}; it holds {listing(entries)}); "
                          "use a new or empty folder", file=path)
 
 

@@ -510,3 +510,13 @@ def test_evaluate_refuses_a_limit_of_zero_as_the_cli_does(small_dataset, tmp_pat
         bc.evaluate(small_dataset, tmp_path / "r", limit=0, plots=False)
     assert str(e.value) == "limit must be a whole number >= 1 (or None: every sample), got 0"
     assert not (tmp_path / "r").exists()
+
+
+def test_a_bundle_folder_whose_marker_is_a_folder_says_so(small_dataset, tmp_path, capsys):
+    from bevclassic.cli import main
+
+    out = tmp_path / "b"
+    (out / "bundle.json").mkdir(parents=True)  # was "(no bundle.json; it holds bundle.json)"
+    assert main(["localize", str(small_dataset), "--id", "synth21_00000", "--out", str(out), "-q"]) == 1
+    assert (f"{out}: folder is not empty and is not a localize bundle (bundle.json is not a file; it holds "
+            "bundle.json)") in capsys.readouterr().err
