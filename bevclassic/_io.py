@@ -17,8 +17,9 @@ from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
-__all__ = ["load_json", "json_loads", "atomic_write_bytes", "atomic_write_text", "check_out_dir", "check_out_file",
-           "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
+__all__ = ["load_json", "json_loads", "not_a_file", "atomic_write_bytes", "atomic_write_text", "named_os_error",
+           "check_not_empty", "empty_path_message", "check_out_dir", "check_out_file", "FolderLock",
+           "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
 
 def _json_int(text: str) -> int | float:
@@ -36,13 +37,19 @@ def json_loads(text: str) -> Any:
     return json.loads(text, parse_int=_json_int)
 
 
+def not_a_file(path: str | Path, what: str = "file") -> str:
+    """Why ``path``, which is no file, cannot be read as ``what``: "<what> not found", or "is a folder, not a
+    <what>" (a folder where dataset.json, samples.jsonl or a map goes was said to be "not found")."""
+    return f"is a folder, not a {what}" if Path(path).is_dir() else f"{what} not found"
+
+
 def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError) -> Any:
     """Parse a JSON file; a missing file, malformed JSON or non-UTF-8 bytes raise ``error``
     naming the file (and the line for malformed JSON). ``what`` names the file in the
     not-found message ("map file", "nuScenes table" ...)."""
     path = Path(path)
     if not path.is_file():
-        raise error(f"{what} not found", file=path)
+        raise error(not_a_file(path, what), file=path)
     try:
         # utf-8-sig: a byte-order mark (some Windows editors write one) is not an error
         return json_loads(path.read_text(encoding="utf-8-sig"))
@@ -84,10 +91,29 @@ def _umask() -> int:
     return mask
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+def named_os_error(e: OSError, path: str | Path, hint: str = "") -> OSError:
+    """``e`` naming ``path`` (a write into an open file, or a temp file, raises without the file: a full
+    disk or a file-size limit said only "No space left on device" / "File too large"), ``hint`` after
+    the reason."""
+    return OSError(e.errno, f"{e.strerror or e}{hint}", str(path))
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, *, sync: bool = True) -> None:
     """Replace ``path`` with ``data`` so that a reader (or a crash) sees the old file or the
-    new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder."""
+    new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder.
+    An error names ``path`` (the earlier file is kept). ``sync=False`` leaves out the two fsyncs
+    (the rename alone keeps a reader from a torn file; a dataset's thousands of PNGs took 6 ms
+    more each)."""
     path = Path(path)
+    try:
+        _atomic_write(path, data, sync)
+    except OSError as e:
+        raise named_os_error(e, path, " (the file there, if any, is unchanged)") from None
+    if sync:
+        _fsync_dir(path.parent)
+
+
+def _atomic_write(path: Path, data: bytes, sync: bool) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         # mkstemp makes the file private (0600): metrics.json, config.json and a rewritten
@@ -101,8 +127,9 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         os.chmod(tmp, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -110,11 +137,10 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         except OSError:
             pass
         raise
-    _fsync_dir(path.parent)
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
+def atomic_write_text(path: str | Path, text: str, *, sync: bool = True) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"), sync=sync)
 
 
 # --- output paths ---------------------------------------------------------------------------
@@ -160,10 +186,22 @@ def dangling_link(path: Path) -> str:
     return ""
 
 
+def empty_path_message(what: str) -> str:
+    return f"{what}: an empty path (an unset variable in a script?)"
+
+
+def check_not_empty(path: str | Path, what: str) -> None:
+    """Refuse a path given as an empty (or blank) string: ``Path("")`` is the working folder, so a script's
+    unset variable wrote a run there, or read it as a dataset."""
+    if isinstance(path, str) and not path.strip():
+        raise InputError(empty_path_message(what))
+
+
 def check_out_dir(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be a writable output folder: an existing
     folder we can create files in, or a path whose nearest existing parent is one.
     Raises :class:`InputError` naming the path (nothing is created)."""
+    check_not_empty(path, option)
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{option} must be a folder, but this is a file", file=path)
@@ -208,7 +246,9 @@ def check_own_folder(path: str | Path, marker: str, what: str) -> None:
         return
     entries = entries_besides_locks(path)
     if entries:
-        raise InputError(f"folder is not empty and is not a {what} (no {marker}; it holds {listing(entries)}); "
+        # a folder or FIFO of the marker's name was "no bundle.json; it holds bundle.json"
+        no = f"{marker} is not a file" if (path / marker).exists() else f"no {marker}"
+        raise InputError(f"folder is not empty and is not a {what} ({no}; it holds {listing(entries)}); "
                          "use a new or empty folder", file=path)
 
 
@@ -298,6 +338,7 @@ def first_spellings(paths: Sequence[str | Path]) -> list[int]:
 def check_out_file(path: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``path`` can be written as a file: not a folder, and its
     folder (or the nearest existing parent of it) writable. Raises :class:`InputError`."""
+    check_not_empty(path, option)
     path = Path(path)
     if path.is_dir():
         raise InputError(f"{option} must be a file path, but this is a folder", file=path)
@@ -494,6 +535,27 @@ class FolderLock:
             return (f"took over the lock of {_describe(self.took_over)}: it was free, but a process on "
                     f"another host cannot be checked from here; if that run is still going, stop one of them")
         return f"took over the stale lock of {_describe(self.took_over)} (that process is gone)"
+
+    def check(self) -> None:
+        """Raise :class:`FolderLockedError` when the lock file is no longer the one this lock holds: removed
+        or replaced while the run went on (``rm run.lock``, as other tools' stale locks are cleared). A second
+        run then locked a new file, both wrote into the folder, and every later read of its predictions failed
+        on the ids written twice."""
+        if self._fd is None:
+            return
+        mine = os.fstat(self._fd)
+        try:
+            there = os.stat(self.path)
+        except FileNotFoundError:
+            there = None
+        if there is not None and (there.st_ino, there.st_dev) == (mine.st_ino, mine.st_dev):
+            return
+        holder = lock_holder(self.path) if there is not None else None
+        now = f"; {_describe(holder)} holds the new one" if holder else ""
+        raise FolderLockedError(f"{self.path} was removed or replaced while this run held it{now}: stopped so that "
+                                f"two runs do not write into one folder (finished work is kept; a lock file needs no "
+                                f"removing: the next run takes over the lock of a command that stopped)",
+                                holder or {})
 
     def release(self) -> None:
         if self._fd is None:

@@ -22,16 +22,17 @@ import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import WRITE_LOCK, entries_besides_locks, json_loads, listing, load_json
+from ._io import (WRITE_LOCK, atomic_write_text, check_not_empty, entries_besides_locks, json_loads, listing, load_json,
+                  named_os_error, not_a_file)
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import GridSpecError, SearchGrid, grid_spec
 from .raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
-                     read_bitmask_png, write_bitmask_png)
+                     read_bitmask_png, write_bitmask_png, write_image)
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
@@ -98,7 +99,7 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
     """Yield (line number, parsed object) for each non-blank line; bad JSON names the line."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError("file not found", file=path)
+        raise DatasetError(not_a_file(path), file=path)
     with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
         cap = MAX_LINE_BYTES
         for i, raw in enumerate(iter(lambda: f.readline(cap + 1), b""), 1):
@@ -367,6 +368,13 @@ class UnknownSampleError(DatasetError, KeyError):
 
 
 # --- reader ----------------------------------------------------------------------------
+def _check_sample(sample) -> None:
+    """A :class:`Sample` where one goes: an id there was "'str' object has no attribute 'query'"."""
+    if not isinstance(sample, Sample):
+        hint = f" (ds[{sample!r:.60}] is that sample)" if isinstance(sample, str) else ""
+        raise TypeError(f"expected a Sample{hint}, got {type(sample).__name__} {sample!r:.60}")
+
+
 class Dataset:
     """A dataset in format v1, opened lazily: rasters load on demand.
 
@@ -387,6 +395,7 @@ class Dataset:
     """
 
     def __init__(self, root: str | Path, *, allow_outside: bool = False):
+        check_not_empty(root, "dataset")
         self.root = Path(root)
         if self.root.is_file():  # Dataset("d/dataset.json"), or a samples.jsonl path
             raise DatasetError(f"is a file; a dataset is its folder ({self.root.parent})", file=self.root)
@@ -521,9 +530,9 @@ class Dataset:
         sidecar = self.resolve(str(Path(map_rel).with_suffix(".json")), key="map", line=line)
         src = dict(file=self.root / "samples.jsonl", line=line, key="map")
         if not png.is_file():
-            raise DatasetError(f"map raster not found: {png}", **src)
+            raise DatasetError(f"{not_a_file(png, 'map raster')}: {png}", **src)
         if not sidecar.is_file():
-            raise DatasetError(f"georeference sidecar not found: {sidecar}", **src)
+            raise DatasetError(f"{not_a_file(sidecar, 'georeference sidecar')}: {sidecar}", **src)
         d = load_json(sidecar, what="georeference sidecar", error=DatasetError)
         if not isinstance(d, Mapping):
             raise DatasetError("must be a JSON object", file=sidecar)
@@ -551,6 +560,7 @@ class Dataset:
         return m
 
     def window_bounds(self, sample: Sample) -> tuple[float, float, float, float]:
+        _check_sample(sample)
         frame = self.map_frame(sample.map, sample=sample)
         if sample.window is None:
             return frame.bounds
@@ -641,6 +651,7 @@ class Dataset:
         return BEVRaster(layers.astype(np.float32), self.classes, frame, valid)
 
     def load_query(self, sample: Sample) -> BEVRaster:
+        _check_sample(sample)
         if sample.query is None:
             raise DatasetError("sample has no 'query' raster (build one from its sensors)",
                                file=self.root / "samples.jsonl", line=sample.line, key="query")
@@ -654,6 +665,7 @@ class Dataset:
     def iter_history(self, sample: Sample, *, last: int | None = None) -> Iterator[tuple[int, BEVRaster, Pose2D]]:
         """(index in ``history``, raster, rel_pose) of each earlier frame, oldest first, decoded one at a time
         (validate held all of a sample's frames at once: 1.1 GB for 1000 of them)."""
+        _check_sample(sample)
         first = 0 if last is None else max(len(sample.history) - last, 0)
         shape = self._png_shape(sample.query, sample, "query") if sample.query is not None else None
         for j, h in enumerate(sample.history):
@@ -678,6 +690,7 @@ class Dataset:
         line (not its line number), dataset.json's grid and classes, and the size and modification
         time of every file it names (and of the map's sidecar). Stats only, no file is read: a run resumes a prediction
         only while this is unchanged (a dataset rewritten in place keeps its ids)."""
+        _check_sample(sample)
         import hashlib
 
         h = hashlib.sha1(json.dumps(sample.to_dict(), sort_keys=True, separators=(",", ":"), default=str).encode())
@@ -705,7 +718,7 @@ class Dataset:
         limit (header only)."""
         png = self.root / map_rel
         if not png.is_file():
-            raise DatasetError(f"map raster not found: {png}", file=png)
+            raise DatasetError(f"{not_a_file(png, 'map raster')}: {png}", file=png)
         w, h, depth, color = png_header(png)
         problem = bitmask_header_problem(depth, color)
         if problem:
@@ -789,6 +802,25 @@ class Dataset:
             self.check_query_shape(s, query_resolutions_m)
 
 
+def unread_classes_problem(classes: Sequence[str]) -> str | None:
+    """What declared ``classes`` that are none of :data:`~bevclassic.raster.CLASSES` mean (None when all are): the
+    built-in retrievers pick layers by those names and ignore any other. The format allows any names, so a dataset
+    of another tool's ("road", "crosswalk") was valid and every sample declined "query has no structure"."""
+    other = [c for c in classes if c not in CLASSES]
+    if not other:
+        return None
+    names = ", ".join(repr(c) for c in other)
+    known = ", ".join(CLASSES)
+    one = len(other) == 1
+    rename = ("rename it in dataset.json if it is one of those under another name" if one else
+              "rename them in dataset.json if they are those under other names")
+    if len(other) == len(classes):
+        return (f"none of the classes {names} is one bevclassic's retrievers read ({known}): the built-in presets "
+                f"decline every sample ('query has no structure'); {rename}")
+    return (f"{names} {'is' if one else 'are'} not among the classes bevclassic's retrievers read ({known}): they "
+            f"ignore {'its layer' if one else 'those layers'}; {rename}")
+
+
 def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool = False,
                      query_resolutions_m: Sequence[float] = ()) -> tuple[Dataset | None, list[str], dict]:
     """Check a dataset against format v1.
@@ -810,6 +842,9 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     samples_path = ds.root / "samples.jsonl"
     if not ds.samples:
         errors.append(str(DatasetError("no samples: the file holds no sample line", file=samples_path)))
+    unread = unread_classes_problem(ds.classes)
+    if unread:
+        warnings.append(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     maps: dict[str, MapFrame] = {}
     bad_maps: dict[str, list] = {}  # map -> [error, samples using it]
     present = {k: 0 for k in ("window", "pose", "query", "history", "context", "sensors", "query_valid")}
@@ -1014,7 +1049,7 @@ class DatasetWriter:
             # an old samples.jsonl goes first: beside maps and queries being rewritten it would be read
             # as a finished dataset if this build stops halfway
             (self.root / "samples.jsonl").unlink(missing_ok=True)
-            (self.root / "dataset.json").write_text(json.dumps(head, indent=2) + "\n")
+            atomic_write_text(self.root / "dataset.json", json.dumps(head, indent=2) + "\n")
             self._f = open(self.root / PARTIAL_SAMPLES, "w", encoding="utf-8")
         except BaseException:
             self._release()
@@ -1063,7 +1098,8 @@ class DatasetWriter:
         rel = f"maps/{name}.png"
         write_bitmask_png(self.root / rel, raster.layers)
         side = {"resolution_m": raster.resolution, "bounds": list(raster.bounds)}
-        (self.root / rel).with_suffix(".json").write_text(json.dumps(side) + "\n")
+        # as its PNG, without fsync: a dataset of a map per sample writes thousands
+        atomic_write_text((self.root / rel).with_suffix(".json"), json.dumps(side) + "\n", sync=False)
         self._map_bounds[rel] = tuple(float(v) for v in raster.bounds)
         return rel
 
@@ -1076,10 +1112,9 @@ class DatasetWriter:
         write_bitmask_png(self.root / rel, (query.layers >= 0.5) & query.valid[None])
         vrel = None
         if write_valid or (write_valid is None and not query.valid.all()):
-            import cv2
-
             vrel = f"queries/{name}_valid.png"
-            cv2.imwrite(str(self.root / vrel), query.valid.astype(np.uint8) * 255)
+            # was cv2.imwrite unchecked: on a full disk a torn or missing mask, and the dataset written on
+            write_image(self.root / vrel, query.valid.astype(np.uint8) * 255)
         return rel, vrel
 
     def add_sample(self, sample: Sample | Mapping) -> None:
@@ -1096,8 +1131,11 @@ class DatasetWriter:
                 except ValueError as e:
                     raise ValueError(f"sample {d['id']!r}: {e}") from None
         self._ids.add(d["id"])
-        self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
-        self._f.flush()
+        try:
+            self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
+            self._f.flush()
+        except OSError as e:  # a full disk said only "No space left on device"
+            raise named_os_error(e, self.root / PARTIAL_SAMPLES, " (the dataset is unfinished: run it again)") from None
 
     def close(self) -> None:
         """Finish the dataset: ``samples.jsonl`` appears (complete) only now."""
@@ -1298,15 +1336,19 @@ class PredictionWriter:
     at most the line being written (which :func:`read_predictions` repairs). ``digests``
     ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`."""
 
-    def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None):
+    def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None,
+                 guard: Callable[[], None] | None = None):
         self.path = Path(path)
         self.digests = digests or {}
+        self.guard = guard  # called before each line: raises when this writer may no longer write (a lost lock)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True)
                                             if self.path.exists() else {})
         self._f = open(self.path, "a", encoding="utf-8")
 
     def write(self, pred: Prediction) -> None:
+        if self.guard is not None:
+            self.guard()
         if pred.id in self.digests:
             pred = replace(pred, extra={**pred.extra, DIGEST_KEY: self.digests[pred.id]})
         try:
@@ -1319,7 +1361,7 @@ class PredictionWriter:
 
     def _named(self, e: OSError) -> OSError:
         """``e`` naming this file (a full disk said only "No space left on device")."""
-        return OSError(e.errno, f"{e.strerror or e} (the finished lines are kept; a re-run resumes)", str(self.path))
+        return named_os_error(e, self.path, " (the finished lines are kept; a re-run resumes)")
 
     def close(self) -> None:
         if not self._f.closed:

@@ -49,7 +49,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from ._io import FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, listing
-from .dataset import DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions
+from .dataset import (DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions,
+                      unread_classes_problem)
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
 __all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",
@@ -287,8 +288,9 @@ def p2m_tables(config: Mapping) -> dict[str, str]:
 
 
 def _is_run_folder(out: Path) -> bool:
-    try:
-        cfg = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
+    path = out / CONFIG_FILE
+    try:  # a plain file only: opening a FIFO there waited for a writer, for ever
+        cfg = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
         if isinstance(cfg, dict) and "localizer" in cfg and "dataset" in cfg:
             return True
     except (OSError, ValueError, RecursionError):  # RecursionError: a config.json nested thousands deep
@@ -415,7 +417,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         preset's name without ``config``, else "custom").
     workers : processes; 1 runs in this process. At most the CPUs available (more are
         capped, with a note).
-    limit : only the first ``limit`` samples of samples.jsonl.
+    limit : only the first ``limit`` samples of samples.jsonl (>= 1; None: every sample).
     plots : write the PNG plots (needs matplotlib).
     on_result : called with each new prediction as it is written (progress bars).
     on_start : called once with (samples to run now, samples already done).
@@ -449,11 +451,18 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     given = config if isinstance(config, Localizer) else None
     if given is not None:
         config = config.config.to_mapping()
+    if label is not None and (not isinstance(label, str) or (label and not label.strip())
+                              or not label.isprintable()):
+        # a line break split report.md's title and eval-compare's row; 5 went into config.json as a number
+        raise ConfigError(f"label must be a name on one line (printable text), got {label!r:.60}")
     if not isinstance(plots, bool):  # plots="no" drew them
         raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
     if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
         raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
                           f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")
+    if isinstance(config, os.PathLike):  # a preset file: "expected a mapping of options, got PosixPath(...)"
+        raise ConfigError(f"config must be a mapping of localizer options, got the path {str(config)!r}; a "
+                          f"preset file is bevclassic.presets.resolve({str(config)!r})[1]")
     cfg = LocalizerConfig.from_mapping(config).to_mapping()
     label = label or _preset_named(cfg) or "custom"
     from .mapindex import supports_map_index
@@ -462,8 +471,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     retriever = (given if given is not None else Localizer(cfg)).retriever
     map_indexed = supports_map_index(retriever)
     # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 0):
-        raise ConfigError(f"limit must be a whole number >= 0 (or None: every sample), got {limit!r}")
+    # >= 1, as the CLI's --limit: 0 wrote a report of dashes and said nothing
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 1):
+        raise ConfigError(f"limit must be a whole number >= 1 (or None: every sample), got {limit!r}")
     if isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1:
         raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
     limit = None if limit is None else int(limit)
@@ -488,6 +498,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     # in memory anyway, mapindex.MapIndexStore)
     from .mapindex import one_sample_map, samples_per_map
 
+    unread = unread_classes_problem(ds.classes)
+    if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
+        tell(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     uses = samples_per_map(ds.samples)
     saved = not all(one_sample_map(uses, m) for m in uses)
     unusable = _unusable_index_cache(ds) if map_indexed and saved else ""
@@ -549,7 +562,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
             if retry or changed:
                 _drop_lines(pred_path, retry | changed)
 
-        writer = PredictionWriter(pred_path, digests=digests)
+        writer = PredictionWriter(pred_path, digests=digests, guard=lock.check)
         t0 = time.perf_counter()
         try:
             done = {k for k in writer.done if k in wanted}
@@ -858,7 +871,7 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
 def run_summary(metrics: dict) -> list[tuple[str, str]]:
     """(name, value) rows of the headline numbers, for the CLI's results table."""
     o = metrics["splits"]["overall"]
-    from .report import pct
+    from .report import number_text, pct
 
     rows = [("samples", str(o["n"])), ("localized (ok)", f"{o['n_ok']}")]
     if metrics.get("n_unscored"):  # "samples 0" alone read as nothing localized on a dataset without truth
@@ -867,7 +880,7 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
     rows += [(f"Recall@{k} m", pct(v)) for k, v in o["recall_m"].items()]
     rows += [(f"heading@{k} deg", pct(v)) for k, v in o["heading_recall_deg"].items()]
     med = o["median_error_m"]
-    rows.append(("median error", "-" if med is None else f"{med:.2f} m"))
+    rows.append(("median error", number_text(med, " m")))
     it = o.get("integrity")
     if it:
         at = it["at"]["0.9"]

@@ -32,7 +32,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ._io import open_lock, take_lock
+from ._io import named_os_error, open_lock, take_lock
 from .errors import InputError
 from .limits import Limit
 from .raster import MapRaster
@@ -98,7 +98,8 @@ def _files_hash(png: Path, sidecar: Path):
         h.update(part.read_bytes() if part.is_file() else b"<none>")
         h.update(b"\0")
     settled = time.time_ns() - int(_RACY_S * 1e9)
-    if (_signature(png), _signature(sidecar)) == sig and all(x is None or x[1] < settled and x[2] < settled for x in sig):
+    settled_sig = all(x is None or x[1] < settled and x[2] < settled for x in sig)
+    if (_signature(png), _signature(sidecar)) == sig and settled_sig:
         # not rewritten while it was read, and older than a clock tick of any file system
         _FILE_HASHES.pop(key, None)
         _FILE_HASHES[key] = (sig, h.copy())
@@ -182,8 +183,10 @@ def save_index(path: str | Path, index, key: str, *, about: dict | None = None) 
             np.savez(fh, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
         os.chmod(tmp, 0o644)  # mkstemp makes it private; the cache is shared by workers and users
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError):  # `index --out` on a full disk said only "File too large"
+            raise named_os_error(e, path, " (nothing written)") from None
         raise
     return path
 
@@ -275,8 +278,11 @@ def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo, *, mmap:
 
 
 def cache_dir(dataset_root: str | Path) -> Path:
-    env = os.environ.get("BEVCLASSIC_INDEX_CACHE")
-    return Path(env) if env else Path(dataset_root) / ".cache" / "index"
+    """``$BEVCLASSIC_INDEX_CACHE`` (``~`` expanded), else ``<dataset>/.cache/index`` (also for a variable of
+    only spaces, as the limits read theirs). A quoted ``"~/cache"`` made a folder named ``~`` in the working
+    folder, and ``" "`` one named by a space."""
+    env = os.environ.get("BEVCLASSIC_INDEX_CACHE", "").strip()
+    return Path(env).expanduser() if env else Path(dataset_root) / ".cache" / "index"
 
 
 def cache_file(folder: str | Path, map_rel: str, key: str) -> Path:

@@ -160,7 +160,12 @@ class BEVRaster:
             raise ValueError("layers contain NaN or inf")
         object.__setattr__(self, "layers", layers)
         object.__setattr__(self, "classes", _check_classes(self.classes, layers.shape[0]))
-        valid = np.ones(self.frame.shape, bool) if self.valid is None else np.asarray(self.valid, bool)
+        given = None if self.valid is None else np.asarray(self.valid)
+        if given is not None and given.dtype.kind in "fc" and not np.all(np.isfinite(given)):
+            # NaN is true as a bool: a float mask with NaN for "not seen" counted those pixels as observed
+            raise ValueError("valid mask holds NaN or inf; it is True where the ground was observed, False where "
+                             "not (a float raster's NaN pixels: valid=np.isfinite(raster))")
+        valid = np.ones(self.frame.shape, bool) if given is None else given.astype(bool, copy=False)
         if valid.shape != self.frame.shape:
             raise ValueError(f"valid mask shape {valid.shape} != frame shape {self.frame.shape}")
         object.__setattr__(self, "valid", valid)
@@ -221,8 +226,13 @@ class MapRaster:
         if layers.ndim != 3:
             raise ValueError(f"layers must be (C, H, W), got shape {layers.shape}")
         if layers.shape[1:] != self.frame.shape:
-            raise ValueError(f"layers shape {layers.shape[1:]} != frame shape {self.frame.shape} "
-                             f"for bounds {self.frame.bounds} at {self.frame.resolution} m/px")
+            (h, w), (fh, fw) = layers.shape[1:], self.frame.shape
+            x0, y0, x1, y1 = self.frame.bounds
+            # the sizes in 6 digits: a resolution of 1e-300 printed a frame shape of two 300-digit numbers
+            square = w and h and math.isclose((x1 - x0) / w, (y1 - y0) / h)
+            fits = f" (they fit those bounds at {(x1 - x0) / w:g} m/px)" if square else ""
+            raise ValueError(f"layers are {h} x {w} px, but bounds {self.frame.bounds} at "
+                             f"{self.frame.resolution:g} m/px make {fh:.6g} x {fw:.6g} px{fits}")
         object.__setattr__(self, "layers", layers.astype(bool, copy=False))
         object.__setattr__(self, "classes", _check_classes(self.classes, layers.shape[0]))
 
@@ -338,16 +348,27 @@ def bitmask_header_problem(depth: int, color: int) -> str | None:
             f"{PNG_COLOR_TYPES.get(color, f'colour type {color}')} at {depth} bit")
 
 
-def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
-    """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
+def write_image(path: str | Path, image: np.ndarray, params: Sequence[int] = ()) -> Path:
+    """Write ``image`` (as ``cv2.imwrite`` takes it) in the format of ``path``'s suffix, whole or not at
+    all (parent folders created). cv2.imwrite said only False on a full disk ("could not write ...",
+    no reason; an unchecked call left a torn file): an error names the file and the reason."""
     import cv2
+
+    from ._io import atomic_write_bytes
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), encode_bitmask(layers)):
-        raise OSError(f"could not write {path}")
-    tmp.replace(path)
+    ok, encoded = cv2.imencode(path.suffix, image, list(params))
+    if not ok:
+        raise ValueError(f"could not encode {path}: OpenCV writes no {path.suffix!r} image of "
+                         f"{image.dtype} {image.shape}")
+    atomic_write_bytes(path, encoded.tobytes(), sync=False)
+    return path
+
+
+def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
+    """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
+    write_image(path, encode_bitmask(layers))
 
 
 # --- map <-> query ---------------------------------------------------------------------
