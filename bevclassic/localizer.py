@@ -127,6 +127,10 @@ class LocalizerConfig:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
         if not 0.0 <= self.accept_p_2m <= 1.0:
             raise ValueError(f"accept_p_2m must be in [0, 1], got {self.accept_p_2m}")
+        # a blank path (`--set calibration=` with the variable unset) read as "." and said the table was not found
+        if not isinstance(self.calibration, str) or not self.calibration.strip():
+            raise ValueError(f"calibration must be 'auto', 'none' or the path of a p_2m table, got "
+                             f"{self.calibration!r}")
 
     @classmethod
     def from_mapping(cls, data: Mapping | None) -> "LocalizerConfig":

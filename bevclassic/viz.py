@@ -176,11 +176,10 @@ def tile(images: list[np.ndarray], height: int = 440, per_row: int = 3) -> np.nd
 
 
 def save_rgb(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an RGB uint8 picture as PNG (parent folders created)."""
+    """Write an RGB uint8 picture as PNG, whole or not at all (parent folders created; a full disk is
+    an error naming the file and the reason: :func:`bevclassic.raster.write_image`)."""
     import cv2
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
-    return path
+    from .raster import write_image
+
+    return write_image(path, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))

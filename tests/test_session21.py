@@ -1,5 +1,9 @@
-"""Session 21: the frames a localization fused are the frames that could add evidence."""
+"""Session 21: the frames a localization fused are the frames that could add evidence; the ECE's sampling
+noise; a blank calibration; a picture on a full disk."""
 from __future__ import annotations
+
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -176,3 +180,44 @@ def test_validate_warns_by_the_rule_the_localizer_counts_by(tmp_path):
     hist["rel_pose"] = rel
     (d / "samples.jsonl").write_text(json.dumps(rec) + "\n")
     assert validate_dataset(d)[2]["warnings"] == []
+
+
+def test_a_blank_calibration_is_refused_naming_the_key():
+    from bevclassic.localizer import LocalizerConfig
+    from bevclassic.presets import resolve
+
+    # `--set calibration=$TABLE` with TABLE unset: read as the path "." ("p_2m table not found: .")
+    for blank in ("", "  "):
+        with pytest.raises(ValueError, match="calibration must be 'auto', 'none' or the path of a p_2m table"):
+            LocalizerConfig.from_mapping(resolve("fast", {"calibration": blank})[1])
+
+
+_SAVE_RGB = """
+import resource, sys
+import numpy as np
+from bevclassic.viz import save_rgb
+
+img = (np.random.default_rng(0).random((300, 300, 3)) * 255).astype(np.uint8)  # noise: a PNG of some 270 KB
+save_rgb(sys.argv[1], img[:4, :4])
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+try:
+    save_rgb(sys.argv[1], img)
+except OSError as e:
+    print("OSError", e)
+"""
+
+
+def test_a_picture_that_does_not_fit_is_an_error_naming_it_and_the_old_one_is_kept(tmp_path):
+    # localize bundles, synth's town.png and eval's pictures go through viz.save_rgb, which said "could not
+    # write ..." with no reason and could leave a torn PNG (probe21)
+    import os
+    import subprocess
+
+    import cv2
+
+    path = tmp_path / "pic.png"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, "-c", _SAVE_RGB, str(path)], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert done.stdout.startswith("OSError [Errno 27] File too large") and str(path) in done.stdout, done.stderr
+    assert cv2.imread(str(path)).shape == (4, 4, 3)  # the earlier picture, whole

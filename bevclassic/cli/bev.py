@@ -232,18 +232,16 @@ _BEV_PICTURES = ("bev.png", "bev_valid.png", "bev_color.png", "bev_panels.png")
 
 def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files: list[str], fusion=None) -> dict:
     """Write the pictures and bev.json (last); ``files`` gets each name as it is written."""
-    import cv2
-
     from .._io import atomic_write_text
     from ..config import to_mapping
-    from ..raster import write_bitmask_png
+    from ..raster import write_bitmask_png, write_image
     from ..viz import colorize, save_rgb
 
     bev = result.raster
     # -- lidar section ------------------------------------------------------------------
     write_bitmask_png(out / "bev.png", (bev.layers >= 0.5) & bev.valid[None])
     files.append("bev.png")
-    cv2.imwrite(str(out / "bev_valid.png"), bev.valid.astype(np.uint8) * 255)
+    write_image(out / "bev_valid.png", bev.valid.astype(np.uint8) * 255)  # whole, or an error naming it
     files.append("bev_valid.png")
     color = colorize(bev.layers, bev.classes, bev.valid)
     save_rgb(out / "bev_color.png", color)
