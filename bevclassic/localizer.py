@@ -178,7 +178,9 @@ class LocalizationResult:
         Wall seconds of ``segment``, ``fuse``, ``prepare`` (0 when the window index was
         reused), ``retrieve``, ``align``, ``integrity`` (p_2m and hypotheses) and ``total``.
     query : BEVRaster or None
-        The (fused) query that was localized, for pictures.
+        The (fused) query that was localized, for pictures. It makes a result about 1.1 MB at the paper's
+        query size (2 with ``latest``): a script localizing many queries keeps what it needs (``pose``,
+        ``p_2m``, ``hypotheses``), not the results (10,000 of them held about 10 GB, probe21).
     frames_used : int
         Frames fused into the query: the current one and the history frames that could reach it
         (:meth:`Localizer.fuse_history`); for a BEV built from sensors, which fuses no history query
