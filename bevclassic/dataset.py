@@ -815,8 +815,9 @@ def unread_classes_problem(classes: Sequence[str]) -> str | None:
     rename = ("rename it in dataset.json if it is one of those under another name" if one else
               "rename them in dataset.json if they are those under other names")
     if len(other) == len(classes):
-        return (f"none of the classes {names} is one bevclassic's retrievers read ({known}): the built-in presets "
-                f"decline every sample ('query has no structure'); {rename}")
+        return (f"none of the classes {names} is one bevclassic's retrievers read ({known}): the presets but "
+                f"`learned` (whose model reads the classes it was trained on) decline every sample ('query has no "
+                f"structure'); {rename}")
     return (f"{names} {'is' if one else 'are'} not among the classes bevclassic's retrievers read ({known}): they "
             f"ignore {'its layer' if one else 'those layers'}; {rename}")
 
@@ -886,6 +887,12 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 q = ds.load_query(s)
                 if s.history:
                     for j, hq, rel in ds.iter_history(s):  # a frame of another shape: iter_history's error
+                        if not hq.valid.any():  # a drop-out: nothing to place, whatever its rel_pose
+                            warnings.append(str(DatasetError(
+                                "observed nothing (its validity mask is all 0): fused, it adds nothing, and "
+                                "it is not counted among the frames used", file=samples_path, line=s.line,
+                                key=f"history[{j}].query_valid")))
+                            continue
                         far = _history_out_of_reach(q, hq, rel)
                         if far:
                             warnings.append(str(DatasetError(far, file=samples_path, line=s.line,

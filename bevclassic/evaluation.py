@@ -41,6 +41,7 @@ import os
 import sys
 import time
 import traceback
+import unicodedata
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -452,9 +453,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     if given is not None:
         config = config.config.to_mapping()
     if label is not None and (not isinstance(label, str) or (label and not label.strip())
-                              or not label.isprintable()):
+                              or any(unicodedata.category(c) in ("Cc", "Zl", "Zp") for c in label)):
         # a line break split report.md's title and eval-compare's row; 5 went into config.json as a number
-        raise ConfigError(f"label must be a name on one line (printable text), got {label!r:.60}")
+        raise ConfigError(f"label must be a name on one line (no control characters), got {label!r:.60}")
     if not isinstance(plots, bool):  # plots="no" drew them
         raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
     if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
@@ -498,7 +499,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     # in memory anyway, mapindex.MapIndexStore)
     from .mapindex import one_sample_map, samples_per_map
 
-    unread = unread_classes_problem(ds.classes)
+    # a learned retriever reads its model's classes, whatever they are called (learned.data.classes_problem)
+    unread = None if cfg["retriever"]["name"] == "learned" else unread_classes_problem(ds.classes)
     if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
         tell(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     uses = samples_per_map(ds.samples)

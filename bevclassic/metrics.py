@@ -232,12 +232,17 @@ def ece_if_calibrated(p: np.ndarray, *, draws: int = 2000, seed: int = 0) -> np.
     p = np.asarray(p, float).reshape(-1)
     if not len(p) or draws < 1:
         return np.zeros(0)
-    idx = np.minimum((p * ECE_BINS).astype(int), ECE_BINS - 1)
-    onehot = np.zeros((len(p), ECE_BINS))
-    onehot[np.arange(len(p)), idx] = 1.0
+    idx = np.minimum((p * ECE_BINS).astype(int), ECE_BINS - 1)  # reliability_bins' bins
     # per bin, |sum of p - hits| is its count times |mean p - hit rate|: the ECE's numerator
-    hits = np.random.default_rng(seed).random((draws, len(p))) < p
-    return np.abs(p @ onehot - hits.astype(float) @ onehot).sum(axis=1) / len(p)
+    p_sums = np.bincount(idx, weights=p, minlength=ECE_BINS)
+    rng = np.random.default_rng(seed)
+    out = np.empty(draws)
+    block = max(1, min(draws, (1 << 22) // len(p)))  # replays drawn at once: memory stays ~ 32 MB at any n
+    for start in range(0, draws, block):
+        hits = rng.random((min(block, draws - start), len(p))) < p
+        for k, row in enumerate(hits):
+            out[start + k] = np.abs(p_sums - np.bincount(idx[row], minlength=ECE_BINS)).sum() / len(p)
+    return out
 
 
 def integrity(scores: Sequence[SampleScore]) -> dict:

@@ -58,11 +58,13 @@ def _save(fig, path: Path) -> Path:
     from ._io import atomic_write_bytes
 
     fig.tight_layout()
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=100)
-    plt.close(fig)
+    buf = io.BytesIO()
+    try:  # the format the path's suffix names, as savefig(path) chose it (an .svg was written as PNG bytes)
+        fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=100)
+    finally:
+        plt.close(fig)
     # written whole or not at all, and an error names the picture (a full disk said only "File too large")
-    atomic_write_bytes(path, png.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 

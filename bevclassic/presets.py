@@ -149,7 +149,7 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     return label, cfg.to_mapping()
 
 
-def write_mirror(folder: str | Path, *, overwrite: bool = False) -> list[Path]:
+def write_mirror(folder: str | Path, *, overwrite: bool = False, option: str = "folder") -> list[Path]:
     """Write every preset as ``folder/<name>.json`` (the user-facing mirror).
 
     A file there that holds something else (a preset the user edited, as the mirror invites, or a file of
@@ -157,7 +157,7 @@ def write_mirror(folder: str | Path, *, overwrite: bool = False) -> list[Path]:
     :class:`~bevclassic.errors.ConfigError` names the files. A file that already holds the preset is left."""
     from ._io import atomic_write_text, check_out_dir
 
-    folder = check_out_dir(folder, option="--write")  # a file there was "File exists: FILE"
+    folder = check_out_dir(folder, option=option)  # a file there was "File exists: FILE"
     texts = {folder / f"{name}.json": json.dumps(cfg, indent=2) + "\n" for name, cfg in PRESETS.items()}
     if not overwrite:
         kept = []

@@ -222,7 +222,7 @@ def test_evaluate_refuses_a_label_that_is_not_one_printable_line(small_dataset, 
     # "mine\nv2" split report.md's title ("# Evaluation: preset `mine" then "v2`") and eval-compare's row
     with pytest.raises(ConfigError) as e:
         bc.evaluate(small_dataset, tmp_path / "r", label=label, plots=False)
-    assert str(e.value) == f"label must be a name on one line (printable text), got {label!r}"
+    assert str(e.value) == f"label must be a name on one line (no control characters), got {label!r}"
     assert not (tmp_path / "r").exists()
 
 
@@ -253,8 +253,9 @@ def test_classes_no_retriever_reads_are_warned_of_by_validate_and_eval(small_dat
     assert errors == []
     expected = (f"{d / 'dataset.json'}, key 'classes': none of the classes 'road', 'xing', 'sidewalk', 'stopline', "
                 "'parking', 'lane' is one bevclassic's retrievers read (drivable_area, ped_crossing, walkway, "
-                "stop_line, carpark_area, divider): the built-in presets decline every sample ('query has no "
-                "structure'); rename them in dataset.json if they are those under other names")
+                "stop_line, carpark_area, divider): the presets but `learned` (whose model reads the classes it was "
+                "trained on) decline every sample ('query has no structure'); rename them in dataset.json if they "
+                "are those under other names")
     assert summary["warnings"] == [expected]
     run = bc.evaluate(d, tmp_path / "r", plots=False, limit=1)
     assert run.notes[0] == expected and run.metrics["splits"]["overall"]["n_ok"] == 0

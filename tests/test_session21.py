@@ -221,3 +221,83 @@ def test_a_picture_that_does_not_fit_is_an_error_naming_it_and_the_old_one_is_ke
                           timeout=120)
     assert done.stdout.startswith("OSError [Errno 27] File too large") and str(path) in done.stdout, done.stderr
     assert cv2.imread(str(path)).shape == (4, 4, 3)  # the earlier picture, whole
+
+
+# --- review21b ------------------------------------------------------------------------------------------------
+def test_validate_names_a_history_frame_that_observed_nothing_by_its_mask(tmp_path):
+    import json
+
+    import cv2
+
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=43, samples=1, frames=2, town_size_m=600.0)
+    hist = json.loads((d / "samples.jsonl").read_text())["history"][0]
+    mask_path = d / hist["query_valid"]
+    cv2.imwrite(str(mask_path), np.zeros_like(cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)))
+    # a drop-out frame: its 3.8 m odometry pose was blamed as "not a world pose"
+    (w,) = validate_dataset(d)[2]["warnings"]
+    assert "key 'history[0].query_valid': observed nothing" in w and "rel_pose" not in w
+
+
+def test_a_plot_is_written_in_the_format_its_suffix_names(tmp_path):
+    import matplotlib
+
+    from bevclassic import plots
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for suffix, magic in ((".svg", b"<?xml"), (".png", b"\x89PNG"), (".pdf", b"%PDF")):
+        fig = plt.figure()
+        path = plots._save(fig, tmp_path / f"p{suffix}")
+        assert path.read_bytes().startswith(magic), suffix  # an .svg held PNG bytes
+
+
+def test_ece_if_calibrated_keeps_its_memory_bounded():
+    import tracemalloc
+
+    from bevclassic import metrics
+
+    p = np.random.default_rng(3).random(200_000)
+    tracemalloc.start()  # numpy reports its buffers to tracemalloc: the peak of this call alone
+    try:
+        sims = metrics.ece_if_calibrated(p, draws=50)
+        peak_mb = tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
+    assert len(sims) == 50 and np.all(sims < 0.01)  # 200,000 calibrated samples: almost no noise
+    assert peak_mb < 80  # drawn in blocks of ~32 MB (all 50 replays at once: 50 x 200,000 x 17 bytes, 162 MB)
+
+
+def test_window_frame_refuses_text_and_bools_as_the_other_window_readers_do():
+    from bevclassic.errors import InputError
+    from bevclassic.vector.rasterize import window_frame
+
+    assert window_frame([0, 0, 100, 50], 0.5).bounds == (0.0, 0.0, 100.0, 50.0)
+    for bad in ("1289", [0, 0, True, 10]):  # "1289" was read as the bounds (1, 2, 8, 9)
+        with pytest.raises(InputError, match="window must be 4 finite numbers"):
+            window_frame(bad, 0.5)
+
+
+@pytest.mark.parametrize("label", ["ours\u00a0v2", "run \u2009 b", "dev \U0001F469\u200d\U0001F4BB"])
+def test_evaluate_takes_a_label_with_spaces_and_emoji_of_other_kinds(tmp_path, label):
+    import bevclassic as bc
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=2, samples=1, town_size_m=600.0)
+    run = bc.evaluate(d, tmp_path / "r", label=label, plots=False)
+    assert label in (tmp_path / "r" / "report.md").read_text(encoding="utf-8") and run.metrics
+
+
+def test_write_mirror_names_its_argument_not_the_cli_flag(tmp_path):
+    from bevclassic.errors import InputError
+    from bevclassic.presets import write_mirror
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises((InputError, ValueError)) as e:
+        write_mirror(tmp_path / "f")
+    assert "--write" not in str(e.value) and "folder" in str(e.value)

@@ -101,7 +101,7 @@ class MapStore:
         side["frame"] = self.vmap.frame
         if self.vmap.projection is not None:
             side["projection"] = self.vmap.projection.to_json()
-        atomic_write_text(side_path, json.dumps(side) + "\n")
+        atomic_write_text(side_path, json.dumps(side) + "\n", sync=False)
         return rel
 
     def query(self, pose: Pose2D, frame: EgoFrame) -> BEVRaster:

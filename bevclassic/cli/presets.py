@@ -25,7 +25,7 @@ def run(args) -> int:
         return 2
     if args.write:
         try:
-            written = write_mirror(args.write, overwrite=args.overwrite)
+            written = write_mirror(args.write, overwrite=args.overwrite, option="--write")
         except ConfigError as e:
             print(f"bevclassic presets: error: {e}", file=sys.stderr)
             return 1

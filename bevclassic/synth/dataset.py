@@ -38,6 +38,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .._io import atomic_write_text
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import MissingExtraError
 from ..geometry import EgoFrame
@@ -170,7 +171,7 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
     n_night = n_rain = 0
     with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
         map_rel = w.add_map("town", town.map)
-        (out / "synth.json").write_text(json.dumps({
+        atomic_write_text(out / "synth.json", json.dumps({
             "generator": "bevclassic.synth.write_dataset", "seed": seed, "samples": samples,
             "level": asdict(lv), "frames": frames, "sensors": list(sensors), "town_seed": town.seed,
             "town_size_m": town.bounds[2] - town.bounds[0], "window_m": window_m, "style": town.style,

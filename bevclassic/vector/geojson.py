@@ -347,6 +347,7 @@ def write_geojson(vmap: VectorMap, path: str | Path) -> Path:
 
     from shapely.geometry import mapping
 
+    from .._io import atomic_write_text
     from .model import AreaFeature
 
     feats = []
@@ -361,6 +362,6 @@ def write_geojson(vmap: VectorMap, path: str | Path) -> Path:
                       "geometry": json.loads(json.dumps(geom, default=list))})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"type": "FeatureCollection", "name": vmap.frame, "features": feats},
-                               separators=(",", ":")) + "\n")
+    atomic_write_text(path, json.dumps({"type": "FeatureCollection", "name": vmap.frame, "features": feats},
+                                       separators=(",", ":")) + "\n")
     return path

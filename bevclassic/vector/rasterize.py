@@ -82,13 +82,15 @@ def window_frame(window: Sequence[float], resolution: float, *, map_bounds: Sequ
         is inverted (x1 <= x0 or y1 <= y0, which includes zero size), or (with
         ``map_bounds``) lies wholly outside the map.
     """
+    from ..geometry import four_numbers
+
     res = check_resolution(resolution)
-    try:
-        w = [float(v) for v in window]
-    except (TypeError, ValueError):
-        w = []
-    if len(w) != 4 or not all(math.isfinite(v) for v in w):
-        raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1, got {list(window)}", key=key)
+    try:  # the one parser of four numbers: text ("1289" read as 1, 2, 8, 9) and bools are refused
+        w = four_numbers(window, "window")
+    except (TypeError, ValueError) as e:
+        raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1: {e}", key=key) from None
+    if not all(math.isfinite(v) for v in w):
+        raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1, got {list(w)}", key=key)
     x0, y0, x1, y1 = w
     if not (x1 > x0 and y1 > y0):
         raise InputError(f"window [{x0:g}, {y0:g}, {x1:g}, {y1:g}] is inverted or empty: "
@@ -246,7 +248,8 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
             _fill(mask, frame, g.buffer((f.width_m - res) / 2, cap_style="flat", join_style="mitre",
                                         mitre_limit=2.0))
         _trace(mask, frame, g)
-    layers = np.stack([masks[c][_PAD:_PAD + h, _PAD:_PAD + w].astype(bool) for c in classes]) if classes else np.zeros((0, h, w), bool)
+    layers = (np.stack([masks[c][_PAD:_PAD + h, _PAD:_PAD + w].astype(bool) for c in classes]) if classes
+              else np.zeros((0, h, w), bool))
     return MapRaster(layers, tuple(classes), frame)
 
 
