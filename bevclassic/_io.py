@@ -38,9 +38,15 @@ def json_loads(text: str) -> Any:
 
 
 def not_a_file(path: str | Path, what: str = "file") -> str:
-    """Why ``path``, which is no file, cannot be read as ``what``: "<what> not found", or "is a folder, not a
-    <what>" (a folder where dataset.json, samples.jsonl or a map goes was said to be "not found")."""
-    return f"is a folder, not a {what}" if Path(path).is_dir() else f"{what} not found"
+    """Why ``path``, which is no file, cannot be read as ``what``: "<what> not found", "is a folder, not a
+    <what>" (a folder where dataset.json, samples.jsonl or a map goes was said to be "not found"), or, for a
+    FIFO or a device there, that it is not a regular file."""
+    path = Path(path)
+    if path.is_dir():
+        return f"is a folder, not a {what}"
+    if path.exists():
+        return f"is not a regular file (a FIFO or a device), not a {what}"
+    return f"{what} not found"
 
 
 def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError) -> Any:

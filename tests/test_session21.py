@@ -301,3 +301,17 @@ def test_write_mirror_names_its_argument_not_the_cli_flag(tmp_path):
     with pytest.raises((InputError, ValueError)) as e:
         write_mirror(tmp_path / "f")
     assert "--write" not in str(e.value) and "folder" in str(e.value)
+
+
+def test_a_fifo_where_samples_jsonl_goes_is_said_to_be_one(tmp_path):
+    import os
+
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=2, samples=1, town_size_m=600.0)
+    (d / "samples.jsonl").unlink()
+    os.mkfifo(d / "samples.jsonl")
+    _, errors, _ = validate_dataset(d)  # was "samples.jsonl: file not found", of a path that is there
+    assert any("is not a regular file (a FIFO or a device)" in e for e in errors), errors
