@@ -315,3 +315,14 @@ def test_a_fifo_where_samples_jsonl_goes_is_said_to_be_one(tmp_path):
     os.mkfifo(d / "samples.jsonl")
     _, errors, _ = validate_dataset(d)  # was "samples.jsonl: file not found", of a path that is there
     assert any("is not a regular file (a FIFO or a device)" in e for e in errors), errors
+
+
+def test_validate_json_keeps_its_report_shape_for_an_empty_path(capsys):
+    import json
+
+    from bevclassic.cli import main
+
+    # a script reading report["valid"] got {"error": ..., "exit_code": 2} (review21b)
+    assert main(["validate", "", "--json"]) == 2
+    report = json.loads(capsys.readouterr().out)
+    assert report["valid"] is False and report["exit_code"] == 2 and "empty path" in report["errors"][0]

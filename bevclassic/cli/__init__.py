@@ -188,7 +188,11 @@ def failed(args, message: str, code: int) -> int:
     """Say a command's failure on stderr and, for ``--json``, as the one JSON object on stdout
     (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way)."""
     print(f"bevclassic {args.command}: error: {message}", file=sys.stderr)
-    if getattr(args, "json", False):
+    if getattr(args, "json", False) and args.command == "validate":  # its report's own shape, as validate gives it
+        import json
+
+        print(json.dumps({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2))
+    elif getattr(args, "json", False):
         _json_error(message, code)
     return code
 
