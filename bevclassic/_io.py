@@ -18,7 +18,7 @@ from typing import Any, Sequence
 from .errors import BevError, InputError
 
 __all__ = ["load_json", "json_loads", "not_a_file", "atomic_write_bytes", "atomic_write_text", "named_os_error",
-           "check_not_empty", "empty_path_message", "check_out_dir", "check_out_file", "FolderLock",
+           "is_empty_path", "check_not_empty", "empty_path_message", "check_out_dir", "check_out_file", "FolderLock",
            "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
 
@@ -196,10 +196,15 @@ def empty_path_message(what: str) -> str:
     return f"{what}: an empty path (an unset variable in a script?)"
 
 
+def is_empty_path(path) -> bool:
+    """A path given as an empty (or blank) string: ``Path("")`` is the working folder."""
+    return isinstance(path, str) and not path.strip()
+
+
 def check_not_empty(path: str | Path, what: str) -> None:
     """Refuse a path given as an empty (or blank) string: ``Path("")`` is the working folder, so a script's
     unset variable wrote a run there, or read it as a dataset."""
-    if isinstance(path, str) and not path.strip():
+    if is_empty_path(path):
         raise InputError(empty_path_message(what))
 
 

@@ -145,11 +145,12 @@ def _empty_path_argument(parser: argparse.ArgumentParser, args) -> str | None:
                     yield from actions(sub)
             else:
                 yield a
+    from .._io import is_empty_path
+
     names = {a.dest: (a.option_strings[0] if a.option_strings else a.dest) for a in actions(parser)}
     for dest in sorted(_PATH_ARGUMENTS & set(vars(args))):
         value = getattr(args, dest)
-        values = value if isinstance(value, list) else [value]
-        if any(isinstance(v, str) and not v.strip() for v in values):
+        if any(is_empty_path(v) for v in (value if isinstance(value, list) else [value])):
             return names.get(dest, dest)
     return None
 
@@ -188,7 +189,7 @@ def failed(args, message: str, code: int) -> int:
     """Say a command's failure on stderr and, for ``--json``, as the one JSON object on stdout
     (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way)."""
     print(f"bevclassic {args.command}: error: {message}", file=sys.stderr)
-    if getattr(args, "json", False) and args.command == "validate":  # its report's own shape, as validate gives it
+    if getattr(args, "json", False) and args.command == "validate":  # its report's own shape: one object either way
         import json
 
         print(json.dumps({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2))

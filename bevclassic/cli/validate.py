@@ -47,10 +47,9 @@ def run(args) -> int:
         # "valid" here and refused by eval with the same --set
         localizer = Localizer(config)
     except ConfigError as e:
-        print(f"bevclassic validate: error: {e}", file=sys.stderr)
-        if args.json:  # the report's own shape: a script reading stdout gets one object either way
-            print(json.dumps({"valid": False, "errors": [str(e)], "warnings": [], "exit_code": 2}, indent=2))
-        return 2
+        from . import failed
+
+        return failed(args, str(e), 2)  # with --json, the report's own shape
     ds, errors, summary = validate_dataset(args.dataset, deep=not args.shallow,
                                            allow_outside=args.allow_outside_paths,
                                            query_resolutions_m=resolutions)
