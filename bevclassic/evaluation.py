@@ -801,8 +801,8 @@ def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:
     for p in ps:
         by_stage = p.extra.get("stage_s")
         for k, v in (by_stage.items() if isinstance(by_stage, Mapping) else ()):
-            if _seconds(v) is not None:
-                stages.setdefault(str(k), []).append(_seconds(v))
+            if (sec := _seconds(v)) is not None:
+                stages.setdefault(str(k), []).append(sec)
     return {"mean_time_s": float(wall.mean()), "median_time_s": float(np.median(wall)),
             "mean_cpu_ms": float(np.nanmean(cpu) * 1000) if np.isfinite(cpu).any() else None,
             "stage_mean_ms": {k: float(np.mean(v) * 1000) for k, v in stages.items()}}
