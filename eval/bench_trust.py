@@ -67,6 +67,12 @@ SETS = {
                                                         (195, 196, 197, 198, 207, 208, 209, 210), 30, "lidar"),
     "fusion (simulated) noisy, 120 (205, 206, 211-214)": ("synth-fusion", "noisy", (205, 206, 211, 212, 213, 214), 20,
                                                           "fusion"),
+    # session 22: the `accurate` preset (exhaustive retrieval, correlation then ECC) reads the `fast` table; its p_2m
+    # had never been measured. Fresh seeds, with `fast` on the same queries beside it
+    "synthetic noisy, 160 (220-223)": ("synth", "noisy", (220, 221, 222, 223), 40, "fast"),
+    "real-map noisy, 120 (1005)": ("realmaps", "noisy", (1005,), 30, "fast"),
+    "accurate: synthetic noisy, 160 (220-223)": ("synth", "noisy", (220, 221, 222, 223), 40, "accurate"),
+    "accurate: real-map noisy, 120 (1005)": ("realmaps", "noisy", (1005,), 30, "accurate"),
 }
 REAL_MAPS = ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")
 

@@ -1,0 +1,202 @@
+"""Where a localization in a search window lost the true pose.
+
+A field engineer who knows where the vehicle was (a survey point, an RTK fix, a dataset's
+ground truth) wants to know which stage lost it, and whether a wider search would have found
+it or the map and the query simply prefer the wrong place. :func:`window_search_verdict` reads
+a :class:`~bevclassic.localizer.LocalizationResult` against that truth:
+
+- ``found``: the pose is within 2 m;
+- ``outside``: the truth is not in the search window (the prior was wrong, no search can help);
+- ``declined``: no pose was computed (the result's reason says why);
+- ``coarse``: the truth's cell is not in the chosen cell's 3 x 3 block (the retrieval ranked a
+  look-alike higher, or never scored the truth's cell);
+- ``fine``: the truth was in the block but the fine stage ended elsewhere, with one of
+  :data:`FINE_LOSSES` as ``loss``.
+
+With the query and the window (and the correlation aligner), a fine-stage loss is also told a
+*search* loss (the truth's basin, refined at the last level, scores above the answer: the
+search did not reach it) from a *score* loss (the answer scores higher: the query does not tell
+the two apart, no search setting would keep the truth). The whole-map place search has its
+own verdict (:func:`bevclassic.retrieval.place_search.place_search_verdict`).
+
+``eval/bench_fine.py`` counts the same labels over datasets.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .geometry import Pose2D, angle_diff
+from .grid import SearchGrid
+
+__all__ = ["FINE_LOSSES", "FOUND_M", "pose_errors", "fine_loss", "window_search_verdict"]
+
+#: a pose within this distance of the truth is found (the issue's R@2 m)
+FOUND_M = 2.0
+#: a hypothesis is "the truth's basin" within this distance and heading of the truth: the
+#: finer levels refine +-8 m around it, so a level-0 peak this close can still reach the truth
+BASIN_M, BASIN_DEG = 4.0, 10.0
+#: why a fine stage whose block held the truth ended more than FOUND_M off, in search order:
+#: ``reselect`` a lower-ranked cell replaced a top-cell alignment within FOUND_M; ``failed`` the
+#: top cell's alignment found no pose; ``seed_heading`` no heading the top candidate seeded the
+#: search with is near the true one; ``level0`` the truth's basin was not among the coarsest
+#: level's hypotheses; ``pruned`` it was, but no last-level state came within FOUND_M (dropped or
+#: slid at the finer levels); ``final_pick`` a last-level state within FOUND_M existed, another won
+FINE_LOSSES = ("reselect", "failed", "seed_heading", "level0", "pruned", "final_pick")
+
+
+def pose_errors(pose: Pose2D, truth: Pose2D) -> dict:
+    """Distance, its parts along and across the true heading (metres), heading error (degrees)
+    and whether the heading is turned round (more than 150 degrees off)."""
+    ((along, across),) = truth.inverse().transform(np.array([pose.xy], float))
+    dyaw = math.degrees(abs(angle_diff(pose.yaw, truth.yaw)))
+    return {"err": float(math.hypot(along, across)), "along": float(along), "across": float(across),
+            "yaw_err": float(dyaw), "flipped": bool(dyaw > 150.0)}
+
+
+def _state_pose(state) -> Pose2D:
+    yaw_deg, xy = state[0], state[1]
+    return Pose2D(float(xy[0]), float(xy[1]), math.radians(float(yaw_deg)))
+
+
+def _last_states(debug: dict) -> list:
+    levels = [k for k in debug if k.startswith("level") and k.endswith("_states") and k[5:-7].isdigit()]
+    return debug[max(levels, key=lambda k: int(k[5:-7]))] if levels else []
+
+
+def seeds_hold(candidate, truth: Pose2D, aligner_config) -> bool:
+    """Whether a heading the candidate seeds the fine stage with (its pose's, its alternatives',
+    their reverses with ``seed_flip``) lies within the aligner's swept span of the true heading."""
+    if getattr(aligner_config, "ignore_seeds", False):
+        return True
+    seeds = ([candidate.pose.yaw] if candidate.pose is not None else []) + [y for y, _ in candidate.headings]
+    if not seeds:  # no seed: every heading is swept
+        return True
+    if getattr(aligner_config, "seed_flip", False):
+        seeds += [s + math.pi for s in seeds]
+    span = float(getattr(aligner_config, "seed_span_deg", 180.0)) + 1.5  # + half the level-0 step
+    return any(math.degrees(abs(angle_diff(s, truth.yaw))) <= span for s in seeds)
+
+
+def fine_loss(result, truth: Pose2D, aligner_config=None) -> str:
+    """The :data:`FINE_LOSSES` label of a result whose top cell's block held the truth but whose
+    pose is more than FOUND_M off (reads the aligner's recorded level states; an aligner that
+    records none gives ``final_pick`` when the top cell's pose exists)."""
+    r0 = next((a for a in result.aligned if a.rank == 0), None)
+    chosen = None if result.chosen is None else result.aligned[result.chosen]
+    if r0 is None or r0.alignment.pose is None:
+        return "failed"
+    if chosen is not None and chosen.rank != 0 and pose_errors(r0.alignment.pose, truth)["err"] <= FOUND_M:
+        return "reselect"
+    if aligner_config is not None and not seeds_hold(r0.candidate, truth, aligner_config):
+        return "seed_heading"
+    debug = r0.alignment.debug or {}
+    level0 = debug.get("level0_states")
+    if level0 is not None:
+        near = [pose_errors(_state_pose(s), truth) for s in level0]
+        if not any(e["err"] <= BASIN_M and e["yaw_err"] <= BASIN_DEG for e in near):
+            return "level0"
+        last = [pose_errors(_state_pose(s), truth) for s in _last_states(debug)]
+        if not any(e["err"] <= FOUND_M and e["yaw_err"] <= 3.0 for e in last):
+            return "pruned"
+    return "final_pick"
+
+
+def _truth_probe(result, truth: Pose2D, query, window, grid: SearchGrid, aligner) -> dict | None:
+    """The truth's basin refined at the last level against the answer's own last-level score
+    (the correlation aligner only: its score is what chose the answer)."""
+    from .alignment.correlation import CorrelationAligner, last_level_peak_near
+
+    r0 = next((a for a in result.aligned if a.rank == 0), None)
+    if not isinstance(aligner, CorrelationAligner) or r0 is None or r0.alignment.pose is None:
+        return None
+    last = _last_states(r0.alignment.debug or {})
+    if not last or len(aligner.config.resolutions) < 2:
+        return None
+    pose = r0.alignment.pose
+    answer = min(last, key=lambda st: math.hypot(st[1][0] - pose.x, st[1][1] - pose.y))
+    try:
+        peak = last_level_peak_near(query, window, grid, r0.candidate, truth, aligner.config)
+    except ValueError:  # the truth lies outside the candidate's search region
+        return None
+    truth_score, answer_score = float(peak.score), float(answer[2])
+    return {"truth_score": truth_score, "answer_score": answer_score,
+            "truth_refined_err_m": pose_errors(peak.pose, truth)["err"],
+            "kind": "search" if truth_score > answer_score else "score"}
+
+
+def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=None, query=None,
+                          window=None) -> dict:
+    """Where the localization ``result`` of a window search (``grid``) met and lost ``truth``.
+
+    Returns a JSON-ready dict: ``stage`` (see the module docstring), ``message`` (one line for a
+    person), ``error_m`` / ``yaw_error_deg`` of the pose (None without one), the truth's cell,
+    its rank among the window's cells by coarse score (1 = best; None where the retriever never
+    scored it), its score and the best cell's, whether it was in the top cell and its 3 x 3 block;
+    a fine-stage loss adds ``loss`` and, given ``aligner`` (a correlation aligner), ``query`` and
+    ``window``, ``probe``: the truth's and the answer's last-level scores and ``kind`` search /
+    score."""
+    out: dict = {"stage": "", "message": "", "error_m": None, "yaw_error_deg": None}
+    pose = result.pose
+    if pose is None and result.chosen is not None:  # declined on confidence: the best pose found
+        pose = result.aligned[result.chosen].alignment.pose
+    if pose is not None:
+        e = pose_errors(pose, truth)
+        out.update(error_m=e["err"], yaw_error_deg=e["yaw_err"], along_m=e["along"], across_m=e["across"],
+                   flipped=e["flipped"])
+    if not grid.contains(truth.xy):
+        out.update(stage="outside", message=f"the truth ({truth.x:.1f}, {truth.y:.1f}) lies outside the search "
+                                            f"window {tuple(round(v, 1) for v in grid.window)}: no search of it "
+                                            "can find it (the window's prior is wrong)")
+        return out
+    true_cell = grid.cell_of(truth.xy)
+    scores = np.asarray(result.retrieval.cell_scores, float)
+    best = result.retrieval.best
+    ts = float(scores[true_cell]) if scores.shape == grid.shape else float("nan")
+    finite = np.isfinite(ts)
+    out.update(true_cell=list(true_cell), true_cell_score=ts if finite else None,
+               true_cell_rank=int(np.sum(scores > ts)) + 1 if finite else None,
+               best_cell=list(best.cell) if best is not None else None,
+               best_cell_score=float(np.max(scores)) if scores.size and np.isfinite(np.max(scores)) else None,
+               cells=int(scores.size))
+    out["in_top_cell"] = bool(best is not None and tuple(best.cell) == tuple(true_cell))
+    out["in_block"] = bool(best is not None and SearchGrid.cells_within(tuple(best.cell), tuple(true_cell), 1))
+    if out["error_m"] is not None and out["error_m"] <= FOUND_M:
+        out.update(stage="found", message=f"found: {out['error_m']:.2f} m and {out['yaw_error_deg']:.1f} deg off")
+        return out
+    if pose is None and not result.aligned:
+        out.update(stage="declined", message=f"declined before the fine stage: {result.reason or 'no candidate'}")
+        return out
+    where = (f"{out['error_m']:.1f} m off" if out["error_m"] is not None else "no pose")
+    if not out["in_block"]:
+        if not finite:
+            why = "the retriever never scored the truth's cell (pruned at a coarser level)"
+        else:
+            why = (f"the truth's cell {tuple(true_cell)} ranked #{out['true_cell_rank']} of {out['cells']} "
+                   f"({ts:.3f} against the best {out['best_cell_score']:.3f}): a look-alike place scores higher "
+                   "at the coarse level")
+        out.update(stage="coarse", message=f"lost by the coarse stage ({where}): {why}")
+        return out
+    aligner_config = getattr(aligner, "config", None)
+    loss = fine_loss(result, truth, aligner_config)
+    out.update(stage="fine", loss=loss)
+    text = {"reselect": "a lower-ranked cell replaced the top cell's pose, which was right",
+            "failed": "the top cell's alignment found no pose",
+            "seed_heading": "no heading the coarse stage seeded the fine stage with is near the true one",
+            "level0": "the truth's basin was not among the coarsest level's hypotheses",
+            "pruned": "the truth's basin was a coarse hypothesis, but the finer levels dropped it or slid it away",
+            "final_pick": "a last-level state at the truth existed, but another scored higher"}[loss]
+    msg = f"lost by the fine stage ({where}; the truth was in the chosen block): {text}"
+    if query is not None and window is not None and aligner is not None:
+        probe = _truth_probe(result, truth, query, window, grid, aligner)
+        if probe is not None:
+            out["probe"] = probe
+            if probe["kind"] == "search":
+                msg += (f"; at the last level the truth scores {probe['truth_score']:.3f} against the answer's "
+                        f"{probe['answer_score']:.3f}: a search loss, a wider search would keep it")
+            else:
+                msg += (f"; at the last level the answer scores {probe['answer_score']:.3f} against the truth's "
+                        f"{probe['truth_score']:.3f}: a score loss, the query does not tell the two apart")
+    out["message"] = msg
+    return out

@@ -1,0 +1,155 @@
+"""Where a window search lost the truth (bevclassic.diagnosis), against poses whose answer is known."""
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from bevclassic.diagnosis import FINE_LOSSES, fine_loss, pose_errors, window_search_verdict
+from bevclassic.geometry import Pose2D
+from bevclassic.grid import SearchGrid
+from bevclassic.localizer import Localizer
+from bevclassic.presets import resolve
+from bevclassic.raster import MapRaster, render_query
+from bevclassic.stages import SensorInput
+
+
+@pytest.fixture(scope="module")
+def junction():
+    from bevclassic.synth import make_town, sample_drive_pose
+
+    town = make_town(41, size_m=600.0)
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        p = sample_drive_pose(town, rng, margin_m=80.0)
+        q = render_query(town.map, p)
+        frac = q.layers.reshape(len(q.classes), -1).mean(axis=1)
+        if frac[q.classes.index("drivable_area")] > 0.12 and frac[q.classes.index("ped_crossing")] > 0.002:
+            break
+    x0 = min(max(round((p.x + 60.0 - 250.0) * 2) / 2, town.bounds[0]), town.bounds[2] - 500.0)
+    y0 = min(max(round((p.y - 80.0 - 250.0) * 2) / 2, town.bounds[1]), town.bounds[3] - 500.0)
+    win = (x0, y0, x0 + 500.0, y0 + 500.0)
+    window, grid = town.map.crop(win), SearchGrid(win, 10)
+    loc = Localizer(resolve("fast")[1])
+    query = render_query(window, p)
+    result = loc.localize(SensorInput({}, {}, query=query), window, grid)
+    assert result.ok and result.pose.distance(p) < 1.0
+    return p, window, grid, loc, query, result
+
+
+def test_pose_errors_split_along_and_across_the_true_heading():
+    truth = Pose2D(10.0, 20.0, math.radians(90.0))  # facing north
+    e = pose_errors(Pose2D(13.0, 24.0, math.radians(-90.0)), truth)
+    assert e["err"] == pytest.approx(5.0)
+    assert e["along"] == pytest.approx(4.0) and e["across"] == pytest.approx(-3.0)  # ahead, to the right
+    assert e["yaw_err"] == pytest.approx(180.0) and e["flipped"]
+
+
+def test_a_right_answer_is_found_with_its_error(junction):
+    pose, window, grid, loc, query, result = junction
+    v = window_search_verdict(result, pose, grid, aligner=loc.aligner, query=query, window=window)
+    assert v["stage"] == "found" and v["in_top_cell"] and v["in_block"]
+    assert v["error_m"] == pytest.approx(result.pose.distance(pose))
+    assert v["true_cell"] == list(grid.cell_of(pose.xy)) and v["true_cell_rank"] == 1
+    assert "probe" not in v and v["message"].startswith("found")
+
+
+def test_a_truth_outside_the_window_is_said_so(junction):
+    pose, window, grid, loc, query, result = junction
+    away = Pose2D(grid.window[2] + 30.0, pose.y, pose.yaw)
+    v = window_search_verdict(result, away, grid)
+    assert v["stage"] == "outside" and "outside the search window" in v["message"]
+
+
+def test_a_truth_in_another_block_is_a_coarse_loss_ranked_by_its_cell(junction):
+    """A pretend truth 200 m from the answer (another block): the coarse stage lost it; its rank is the
+    number of cells scoring above its own, plus one."""
+    pose, window, grid, loc, query, result = junction
+    cell = grid.cell_of(result.pose.xy)
+    far_cell = (cell[0], cell[1] + 4) if cell[1] + 4 < grid.cols else (cell[0], cell[1] - 4)
+    b = grid.cell_bounds(*far_cell)
+    truth = Pose2D((b[0] + b[2]) / 2, (b[1] + b[3]) / 2, pose.yaw)
+    v = window_search_verdict(result, truth, grid)
+    scores = result.retrieval.cell_scores
+    assert v["stage"] == "coarse" and not v["in_block"]
+    assert v["true_cell"] == list(far_cell)
+    assert v["true_cell_rank"] == int(np.sum(scores > scores[far_cell])) + 1 > 1
+    assert f"ranked #{v['true_cell_rank']} of {grid.rows * grid.cols}" in v["message"]
+
+
+def test_a_pretend_truth_along_the_road_is_a_fine_score_loss(junction):
+    """The answer is right; a pretend truth 10 m ahead in the same block is lost by the fine stage, and
+    the probe finds the answer scoring above it at the last level: a score loss."""
+    pose, window, grid, loc, query, result = junction
+    ahead = Pose2D(pose.x + 10.0 * math.cos(pose.yaw), pose.y + 10.0 * math.sin(pose.yaw), pose.yaw)
+    v = window_search_verdict(result, ahead, grid, aligner=loc.aligner, query=query, window=window)
+    assert v["stage"] == "fine" and v["in_block"] and v["loss"] in FINE_LOSSES
+    assert v["error_m"] == pytest.approx(result.pose.distance(ahead))
+    assert v["probe"]["kind"] == "score"
+    assert v["probe"]["truth_score"] < v["probe"]["answer_score"] - 0.02
+    assert "score loss" in v["message"]
+    # without the query the verdict stops at the label
+    bare = window_search_verdict(result, ahead, grid)
+    assert bare["stage"] == "fine" and "probe" not in bare
+
+
+def _fake(level0, last, *, r0_pose, chosen_rank=0, seeds=(0.0,), cand_pose=None):
+    """A result whose top cell's alignment recorded ``level0`` and last-level states (yaw_deg, (x, y), score,
+    seeded); the chosen alignment is the one of ``chosen_rank``."""
+    def aligned(rank, pose):
+        cand = SimpleNamespace(pose=cand_pose or Pose2D(0.0, 0.0, seeds[0]), cell=(0, 0),
+                               headings=tuple((s, 1.0) for s in seeds[1:]))
+        debug = {"level0_states": level0, "level2_states": last} if level0 is not None else {}
+        return SimpleNamespace(rank=rank, candidate=cand, alignment=SimpleNamespace(pose=pose, debug=debug))
+    items = [aligned(0, r0_pose)] + ([aligned(1, Pose2D(90.0, 0.0, 0.0))] if chosen_rank else [])
+    return SimpleNamespace(aligned=tuple(items), chosen=chosen_rank)
+
+
+def test_fine_loss_labels_each_way_the_fine_stage_loses_a_truth_it_had_in_its_block():
+    truth = Pose2D(0.0, 0.0, 0.0)
+    cfg = SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
+    wrong = Pose2D(30.0, 0.0, 0.0)
+    near0 = [(0.0, (2.0, 1.0), 0.9, False), (0.0, (30.0, 0.0), 0.95, True)]
+    far0 = [(0.0, (12.0, 0.0), 0.9, False), (0.0, (30.0, 0.0), 0.95, True)]
+    near_last = [(0.5, (0.3, 0.1), 0.81, False), (0.0, (30.0, 0.0), 0.83, True)]
+    far_last = [(0.0, (6.0, 0.0), 0.81, False), (0.0, (30.0, 0.0), 0.83, True)]
+    assert fine_loss(_fake(far0, far_last, r0_pose=wrong), truth, cfg) == "level0"
+    assert fine_loss(_fake(near0, far_last, r0_pose=wrong), truth, cfg) == "pruned"
+    assert fine_loss(_fake(near0, near_last, r0_pose=wrong), truth, cfg) == "final_pick"
+    # seeds 20 deg and more off the true heading: the block search never swept it
+    turned = _fake(near0, near_last, r0_pose=wrong, seeds=(math.radians(20.0), math.pi))
+    assert fine_loss(turned, truth, cfg) == "seed_heading"
+    assert fine_loss(turned, truth, SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=True)) \
+        == "final_pick"
+    assert fine_loss(_fake(near0, near_last, r0_pose=Pose2D(0.5, 0.0, 0.0), chosen_rank=1), truth, cfg) == "reselect"
+    assert fine_loss(_fake(near0, near_last, r0_pose=None), truth, cfg) == "failed"
+    # an aligner that records no level states (ORB, SIFT): nothing to tell the search's steps apart
+    assert fine_loss(_fake(None, None, r0_pose=wrong), truth, cfg) == "final_pick"
+
+
+def test_a_look_alike_twin_the_answer_took_is_a_coarse_loss_at_a_tie(junction):
+    """The junction's neighbourhood copied into another block of the window: against the copy the
+    answer did not take, the verdict is a coarse loss whose cell ties the best one's score."""
+    pose, window, grid, loc, query, result = junction
+    lay = window.layers.copy()
+    f = window.frame
+    r0, c0 = f.rowcol(np.array([[pose.x - 80.0, pose.y + 80.0]]))[0]
+    n = int(round(160.0 / f.resolution))
+    H, W = f.shape
+    for dr, dc in ((460, 0), (-460, 0), (0, 460), (0, -460), (340, 0), (-340, 0), (0, 340), (0, -340)):
+        if 0 <= r0 + dr and r0 + dr + n <= H and 0 <= c0 + dc and c0 + dc + n <= W and 0 <= r0 and r0 + n <= H \
+                and 0 <= c0 and c0 + n <= W:
+            break
+    else:
+        pytest.fail("no room for the twin in the window")
+    lay[:, r0 + dr:r0 + dr + n, c0 + dc:c0 + dc + n] = lay[:, r0:r0 + n, c0:c0 + n]
+    twin = Pose2D(pose.x + dc * f.resolution, pose.y - dr * f.resolution, pose.yaw)
+    twins = MapRaster(lay, window.classes, f)
+    r = loc.localize(SensorInput({}, {}, query=render_query(twins, pose)), twins, grid)
+    answer, other = (pose, twin) if r.pose.distance(pose) < r.pose.distance(twin) else (twin, pose)
+    assert window_search_verdict(r, answer, grid)["stage"] == "found"
+    v = window_search_verdict(r, other, grid)
+    assert v["stage"] == "coarse" and v["true_cell_rank"] <= 3
+    assert v["true_cell_score"] == pytest.approx(v["best_cell_score"], abs=0.05)
