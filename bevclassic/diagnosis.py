@@ -192,9 +192,15 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
         probe = _truth_probe(result, truth, query, window, grid, aligner)
         if probe is not None:
             out["probe"] = probe
-            if probe["kind"] == "search":
+            if probe["kind"] == "search" and loss == "final_pick":
+                # the truth's state reached the last level and scored higher, yet lost: the answer is the
+                # coarse pose's basin, which stays unless beaten by more than the aligner's seed_margin
                 msg += (f"; at the last level the truth scores {probe['truth_score']:.3f} against the answer's "
-                        f"{probe['answer_score']:.3f}: a search loss, a wider search would keep it")
+                        f"{probe['answer_score']:.3f}, too little to displace the coarse pose's basin "
+                        "(the aligner's seed_margin)")
+            elif probe["kind"] == "search":
+                msg += (f"; at the last level the truth scores {probe['truth_score']:.3f} against the answer's "
+                        f"{probe['answer_score']:.3f}: a search loss, the search did not reach the truth's basin")
             else:
                 msg += (f"; at the last level the answer scores {probe['answer_score']:.3f} against the truth's "
                         f"{probe['truth_score']:.3f}: a score loss, the query does not tell the two apart")
