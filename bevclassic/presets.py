@@ -76,7 +76,8 @@ PRESETS: dict[str, dict] = {
 DESCRIPTIONS: dict[str, str] = {
     "fast": "the default: coarse-to-fine pyramid retrieval + correlation alignment that keeps the "
             "coarse pose's basin unless another clearly wins",
-    "accurate": "exhaustive FFT retrieval (accuracy ceiling) + correlation then ECC refinement",
+    "accurate": "exhaustive FFT retrieval (every heading and position of the window) + correlation then ECC "
+                "refinement; 10-15x the CPU of fast and no more accurate on the held-out sets (trust_notes.md)",
     "paper-orb": "the paper's classical baseline: ORB features + RANSAC in the 3x3 block",
     "paper-sift": "the paper's classical baseline: SIFT features + RANSAC in the 3x3 block",
     "learned": "learned cross-attention retriever (needs torch) + correlation alignment",
