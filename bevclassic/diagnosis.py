@@ -30,7 +30,7 @@ import numpy as np
 from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid
 
-__all__ = ["FINE_LOSSES", "FOUND_M", "pose_errors", "fine_loss", "window_search_verdict"]
+__all__ = ["FINE_LOSSES", "FOUND_M", "STAGES", "pose_errors", "fine_loss", "window_search_verdict", "brief", "tally"]
 
 #: a pose within this distance of the truth is found (the issue's R@2 m)
 FOUND_M = 2.0
@@ -44,6 +44,8 @@ BASIN_M, BASIN_DEG = 4.0, 10.0
 #: level's hypotheses; ``pruned`` it was, but no last-level state came within FOUND_M (dropped or
 #: slid at the finer levels); ``final_pick`` a last-level state within FOUND_M existed, another won
 FINE_LOSSES = ("reselect", "failed", "seed_heading", "level0", "pruned", "final_pick")
+#: a verdict's ``stage``, in the order a report lists them
+STAGES = ("found", "outside", "declined", "coarse", "fine")
 
 
 def pose_errors(pose: Pose2D, truth: Pose2D) -> dict:
@@ -206,3 +208,28 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
                         f"{probe['truth_score']:.3f}: a score loss, the query does not tell the two apart")
     out["message"] = msg
     return out
+
+
+def brief(verdict: dict) -> dict:
+    """The part of a verdict a prediction line carries (``diagnosis``): stage, fine loss, the truth's cell
+    rank; no message, no probe."""
+    out = {"stage": verdict["stage"]}
+    if "loss" in verdict:
+        out["loss"] = verdict["loss"]
+    if verdict.get("true_cell_rank") is not None:
+        out["true_cell_rank"] = verdict["true_cell_rank"]
+    return out
+
+
+def tally(briefs) -> dict:
+    """Counts over samples' :func:`brief` verdicts (None: a sample without one, not counted): ``n``, one count
+    per stage of :data:`STAGES`, and ``fine_losses`` the fine-stage losses by :data:`FINE_LOSSES` label."""
+    counts = {"n": 0, **{s: 0 for s in STAGES}, "fine_losses": {k: 0 for k in FINE_LOSSES}}
+    for b in briefs:
+        if not isinstance(b, dict) or b.get("stage") not in STAGES:
+            continue
+        counts["n"] += 1
+        counts[b["stage"]] += 1
+        if b["stage"] == "fine" and b.get("loss") in FINE_LOSSES:
+            counts["fine_losses"][b["loss"]] += 1
+    return counts

@@ -153,3 +153,14 @@ def test_a_look_alike_twin_the_answer_took_is_a_coarse_loss_at_a_tie(junction):
     v = window_search_verdict(r, other, grid)
     assert v["stage"] == "coarse" and v["true_cell_rank"] <= 3
     assert v["true_cell_score"] == pytest.approx(v["best_cell_score"], abs=0.05)
+
+
+def test_tally_counts_stages_and_fine_losses_and_skips_samples_without_a_verdict():
+    from bevclassic.diagnosis import brief, tally
+
+    v = {"stage": "fine", "loss": "level0", "true_cell_rank": 1, "message": "...", "probe": {"kind": "score"}}
+    assert brief(v) == {"stage": "fine", "loss": "level0", "true_cell_rank": 1}
+    t = tally([brief(v), {"stage": "found"}, {"stage": "coarse", "true_cell_rank": 7}, None, {"stage": "bogus"},
+               {"stage": "fine", "loss": "pruned"}, {"stage": "found"}])
+    assert t["n"] == 5 and t["found"] == 2 and t["coarse"] == 1 and t["fine"] == 2 and t["outside"] == 0
+    assert t["fine_losses"]["level0"] == 1 and t["fine_losses"]["pruned"] == 1 and t["fine_losses"]["reselect"] == 0
