@@ -30,7 +30,8 @@ import numpy as np
 from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid
 
-__all__ = ["FINE_LOSSES", "FOUND_M", "STAGES", "pose_errors", "fine_loss", "window_search_verdict", "brief", "tally"]
+__all__ = ["FINE_LOSSES", "FOUND_M", "STAGES", "pose_errors", "seeds_hold", "fine_loss", "truth_probe",
+           "window_search_verdict", "brief", "tally"]
 
 #: a pose within this distance of the truth is found (the issue's R@2 m)
 FOUND_M = 2.0
@@ -105,21 +106,23 @@ def fine_loss(result, truth: Pose2D, aligner_config=None) -> str:
     return "final_pick"
 
 
-def _truth_probe(result, truth: Pose2D, query, window, grid: SearchGrid, aligner) -> dict | None:
-    """The truth's basin refined at the last level against the answer's own last-level score
-    (the correlation aligner only: its score is what chose the answer)."""
+def truth_probe(aligned, truth: Pose2D, query, window, grid: SearchGrid, aligner) -> dict | None:
+    """An aligned candidate's last level refined from the truth (+-1.5 m) against the answer's own
+    last-level state: ``kind`` "search" when the truth's basin scores higher (the search did not reach it,
+    or the seed margin kept the coarse basin), "score" when the answer does (no search setting keeps the
+    truth). The correlation aligner only (its score is what chose the answer); None for another aligner,
+    an alignment without a pose or level states, or a truth outside the candidate's search region."""
     from .alignment.correlation import CorrelationAligner, last_level_peak_near
 
-    r0 = next((a for a in result.aligned if a.rank == 0), None)
-    if not isinstance(aligner, CorrelationAligner) or r0 is None or r0.alignment.pose is None:
+    if not isinstance(aligner, CorrelationAligner) or aligned is None or aligned.alignment.pose is None:
         return None
-    last = _last_states(r0.alignment.debug or {})
+    last = _last_states(aligned.alignment.debug or {})
     if not last or len(aligner.config.resolutions) < 2:
         return None
-    pose = r0.alignment.pose
+    pose = aligned.alignment.pose
     answer = min(last, key=lambda st: math.hypot(st[1][0] - pose.x, st[1][1] - pose.y))
     try:
-        peak = last_level_peak_near(query, window, grid, r0.candidate, truth, aligner.config)
+        peak = last_level_peak_near(query, window, grid, aligned.candidate, truth, aligner.config)
     except ValueError:  # the truth lies outside the candidate's search region
         return None
     truth_score, answer_score = float(peak.score), float(answer[2])
@@ -191,7 +194,8 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
             "final_pick": "a last-level state at the truth existed, but another scored higher"}[loss]
     msg = f"lost by the fine stage ({where}; the truth was in the chosen block): {text}"
     if query is not None and window is not None and aligner is not None:
-        probe = _truth_probe(result, truth, query, window, grid, aligner)
+        r0 = next((a for a in result.aligned if a.rank == 0), None)
+        probe = truth_probe(r0, truth, query, window, grid, aligner)
         if probe is not None:
             out["probe"] = probe
             if probe["kind"] == "search" and loss == "final_pick":

@@ -5,8 +5,8 @@ top-1 candidate's own pose (the pyramid's seed) is from the truth and whether it
 heading seeds hold the true heading, which aligned candidate won and at what score,
 the final error split along / across the true heading, a flipped heading, and
 whether the true basin was among the aligner's level-0 hypotheses or its last-level
-states. Each miss whose truth lay in the top-1 block gets one loss label (see
-:func:`loss_label`).
+states. Each miss whose truth lay in the top-1 block gets one loss label
+(:data:`bevclassic.diagnosis.FINE_LOSSES`, the labels ``bevclassic localize`` gives one sample).
 
 The coarse retrieval does not depend on the fine stage's settings, so it is cached
 per sample (``--cache``) and only the fine stage runs again for each variant; a
@@ -29,6 +29,7 @@ import math
 import pickle
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Callable
 
 import numpy as np
@@ -36,24 +37,15 @@ import numpy as np
 import _common
 from bevclassic.config import parse_overrides
 from bevclassic.dataset import Dataset
-from bevclassic.geometry import Pose2D, angle_diff
+from bevclassic.diagnosis import fine_loss, pose_errors, seeds_hold, truth_probe
+from bevclassic.geometry import Pose2D
 from bevclassic.grid import SearchGrid
 from bevclassic.localizer import Localizer, align_candidates, load_inputs
 from bevclassic.presets import resolve
 
-#: a hypothesis is "the true basin" within this distance and heading of the truth
-BASIN_M, BASIN_DEG = 4.0, 10.0
 #: an error is a slide along the road when its along-heading part is this many times its
 #: across part (and the heading is right mod 180 deg)
 SLIDE_RATIO = 3.0
-
-
-def pose_errors(pose: Pose2D, truth: Pose2D) -> dict:
-    """Distance, along/across the true heading, heading error (deg) and flip of ``pose``."""
-    ((along, across),) = truth.inverse().transform(np.array([pose.xy]))
-    dyaw = math.degrees(abs(angle_diff(pose.yaw, truth.yaw)))
-    return {"err": float(math.hypot(along, across)), "along": float(along), "across": float(across),
-            "yaw_err": float(dyaw), "flipped": bool(dyaw > 150.0)}
 
 
 def _state_errors(states, truth: Pose2D) -> list[dict]:
@@ -63,33 +55,6 @@ def _state_errors(states, truth: Pose2D) -> list[dict]:
         out.append({"err": round(e["err"], 2), "yaw_err": round(e["yaw_err"], 1), "score": round(float(score), 4),
                     "seed": bool(seeded)})
     return out
-
-
-def _in_basin(e: dict) -> bool:
-    return e["err"] <= BASIN_M and e["yaw_err"] <= BASIN_DEG
-
-
-def loss_label(rec: dict) -> str:
-    """Why a sample with the truth in the top-1 block ended more than 2 m off.
-
-    ``reselect``: a lower-ranked cell replaced a rank-0 alignment that was within 2 m;
-    ``seed_heading``: the rank-0 candidate's heading seeds all miss the true heading;
-    ``level0``: the true basin was not among the level-0 hypotheses of the rank-0 block;
-    ``pruned``: it was, but no last-level state came within 2 m (dropped or drifted);
-    ``final_pick``: a last-level state within 2 m existed but another state won.
-    """
-    r0 = next((a for a in rec["aligned"] if a["rank"] == 0), None)
-    if rec["chosen_rank"] not in (None, 0) and r0 is not None and r0["err"] is not None and r0["err"] <= 2.0:
-        return "reselect"
-    if r0 is None or r0["err"] is None:
-        return "failed"
-    if not rec["seed_has_truth"]:
-        return "seed_heading"
-    if not any(_in_basin(s) for s in r0["level0"]):
-        return "level0"
-    if not any(s["err"] <= 2.0 and s["yaw_err"] <= 3.0 for s in r0["final"]):
-        return "pruned"
-    return "final_pick"
 
 
 #: written into a cache folder: how its retrievals were made. Before session 19 the cache held
@@ -154,12 +119,7 @@ def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, 
     rec["in3"] = bool(top is not None and true_cell is not None
                       and SearchGrid.cells_within(tuple(top.cell), tuple(true_cell), 1))
     rec["coarse"] = pose_errors(top.pose, truth) if top is not None and top.pose is not None else None
-    span = float(getattr(loc.aligner.config, "seed_span_deg", 180.0)) + 1.5
-    seeds = [] if top is None else ([top.pose.yaw] if top.pose is not None else []) + [y for y, _ in top.headings]
-    if getattr(loc.aligner.config, "seed_flip", False):
-        seeds += [s + math.pi for s in seeds]
-    rec["seed_has_truth"] = bool(not seeds or any(math.degrees(abs(angle_diff(s, truth.yaw))) <= span
-                                                  for s in seeds))
+    rec["seed_has_truth"] = bool(top is None or seeds_hold(top, truth, loc.aligner.config))
     t0 = time.process_time()
     aligned, chosen = align_candidates(loc.aligner, query, window, grid, retrieval, loc.config)
     rec["align_cpu_s"] = time.process_time() - t0
@@ -186,7 +146,8 @@ def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, 
     err = rec["final"]["err"] if rec["final"] else math.inf
     rec["slid"] = bool(rec["final"] is not None and err > 2.0 and not rec["final"]["flipped"]
                        and abs(rec["final"]["along"]) > SLIDE_RATIO * abs(rec["final"]["across"]))
-    rec["loss"] = loss_label(rec) if rec["in3"] and err > 2.0 else ""
+    rec["loss"] = (fine_loss(SimpleNamespace(aligned=tuple(aligned), chosen=chosen), truth, loc.aligner.config)
+                   if rec["in3"] and err > 2.0 else "")
     r0 = next((a for a in aligned if a.rank == 0), None)
     if truth_probe and rec["loss"] and r0 is not None and r0.alignment.pose is not None:
         rec["probe"] = search_or_score(loc, query, window, grid, r0, truth)
@@ -242,18 +203,12 @@ def corridor_counts(recs: list[dict], tol: float = 1.0) -> list[tuple[float, int
 
 
 def search_or_score(loc: Localizer, query, window, grid: SearchGrid, aligned, truth: Pose2D) -> dict:
-    """Was the loss the search's or the score's? The last level refined from the true pose
-    (``last_level_peak_near``, +-1.5 m) against the answer's own last-level score: ``search``
-    when the truth's basin scores higher (the search did not reach it or the seed margin kept
-    the coarse basin), ``score`` when the answer does (no search setting keeps the truth)."""
-    from bevclassic.alignment.correlation import last_level_peak_near
-
-    answer = _answer_state(aligned.alignment)
-    peak = last_level_peak_near(query, window, grid, aligned.candidate, truth, loc.aligner.config)
-    e = pose_errors(peak.pose, truth)
-    return {"truth_err": round(e["err"], 2), "truth_score": round(peak.score, 4),
-            "answer_score": round(float(answer[2]), 4),
-            "kind": "search" if peak.score > float(answer[2]) else "score"}
+    """Was the loss the search's or the score's? (:func:`bevclassic.diagnosis.truth_probe`, as a record)"""
+    probe = truth_probe(aligned, truth, query, window, grid, loc.aligner)
+    if probe is None:
+        return {}
+    return {"truth_err": round(probe["truth_refined_err_m"], 2), "truth_score": round(probe["truth_score"], 4),
+            "answer_score": round(probe["answer_score"], 4), "kind": probe["kind"]}
 
 
 def _dataset(arg: str, limit: int | None) -> tuple[Dataset, int | None]:
@@ -369,7 +324,7 @@ def report(res: list[list[dict]], labels: list[str], argv: list[str] | None, cpu
                            python=".venv/bin/python")
     lines += ["Same samples and the same cached coarse retrievals for every configuration; the fine stage "
               "runs for each in turn on each sample (CPU interleaved). `lost` = truth in the top-1 cell's "
-              "3x3 block but final error > 2 m, by cause (see `eval/bench_fine.py::loss_label`).", ""]
+              "3x3 block but final error > 2 m, by cause (see `bevclassic.diagnosis.FINE_LOSSES`).", ""]
     rows = []
     for g, keep in groups:
         for label, recs in zip(labels, res):
