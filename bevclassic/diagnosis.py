@@ -168,7 +168,9 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
     out["in_top_cell"] = bool(best is not None and tuple(best.cell) == tuple(true_cell))
     out["in_block"] = bool(best is not None and SearchGrid.cells_within(tuple(best.cell), tuple(true_cell), 1))
     if out["error_m"] is not None and out["error_m"] <= FOUND_M:
-        out.update(stage="found", message=f"found: {out['error_m']:.2f} m and {out['yaw_error_deg']:.1f} deg off")
+        declined = "" if result.ok else f" (the best pose found; not written as ok: {result.reason})"
+        out.update(stage="found",
+                   message=f"found: {out['error_m']:.2f} m and {out['yaw_error_deg']:.1f} deg off{declined}")
         return out
     if pose is None and not result.aligned:
         out.update(stage="declined", message=f"declined before the fine stage: {result.reason or 'no candidate'}")
