@@ -26,6 +26,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Mapping, Sequence
 
+import numpy as np
+
 from . import integrity, registry
 from .config import from_mapping, option, to_mapping
 from .dataset import Hypothesis
@@ -312,6 +314,10 @@ class Localizer:
         self.aligner = _create("aligner", c.aligner)
         integrity.load_model(c)  # a missing or malformed p_2m table fails here, before any work
         self._cache = WindowCache()
+        # localize_map's index of the most recent map, the map it was built from, and its digest
+        self._map: MapRaster | None = None
+        self._map_key: str | None = None
+        self._map_index: Any = None
 
     # -- stages ---------------------------------------------------------------------------
     def prepare(self, window: MapRaster, grid: SearchGrid) -> Any:
@@ -405,6 +411,43 @@ class Localizer:
                                        f"{self.config.min_confidence:.3f}", best.confidence, aligned, chosen)
         return finish(True, best.pose, "", best.confidence, aligned, chosen)
 
+    def localize_map(self, inputs: SensorInput, map_raster: MapRaster, grid: SearchGrid, *,
+                     history: Sequence[tuple[BEVRaster, Pose2D]] = ()) -> LocalizationResult:
+        """Localize one query in the search window ``grid`` of a whole map, as eval does.
+
+        A retriever that indexes whole maps (``prepare_map`` / ``view``) indexes ``map_raster`` once
+        and serves the window as a view of that index, as :meth:`localize_sample` serves a dataset's
+        windows: the map beyond the window counts at the finer levels, so the answer (and p_2m, whose
+        tables were fitted this way) is eval's for the same map and window. A window index
+        (:meth:`prepare` of the crop) would not see that map and can rank other cells near the
+        window's edge. The index of the most recent map is kept for the next call with the same map
+        (the same object, or equal layers, classes and frame); ``timings["index"]`` is the time
+        building it took (0 when kept). Other retrievers prepare the window as :meth:`localize` does.
+        """
+        from .mapindex import build_index, supports_map_index
+
+        window = map_raster.crop(grid.window)
+        if not supports_map_index(self.retriever):
+            return self.localize(inputs, window, grid, history=history)
+        index_s = 0.0
+        if self._map is not map_raster:
+            key = _map_digest(map_raster)
+            if key != self._map_key:
+                self._map = self._map_key = self._map_index = None  # the old index goes before the next is built
+                t0 = time.perf_counter()
+                self._map_index = build_index(self.retriever, map_raster)
+                index_s = time.perf_counter() - t0
+                self._map_key = key
+            self._map = map_raster
+        tp = time.perf_counter()
+        index = self.retriever.view(self._map_index, grid)
+        prep = time.perf_counter() - tp
+        result = self.localize(inputs, window, grid, index=index, history=history)
+        result.timings["prepare"] = prep
+        result.timings["index"] = index_s
+        result.timings["total"] += prep + index_s
+        return result
+
     def localize_sample(self, dataset, sample, *, reuse_window: bool = True) -> LocalizationResult:
         """Load one sample of a :class:`~bevclassic.dataset.Dataset` and localize it.
 
@@ -458,6 +501,18 @@ class Localizer:
             tp = time.perf_counter()
             index = self.prepare(window, grid)
         return index, index_s, time.perf_counter() - tp
+
+
+def _map_digest(map_raster: MapRaster) -> str:
+    """A digest of a map's layers, classes and frame: two maps with equal digests have one index."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    f = map_raster.frame
+    h.update(repr((tuple(map_raster.classes), tuple(f.bounds), f.resolution, map_raster.layers.shape,
+                   str(map_raster.layers.dtype))).encode())
+    h.update(memoryview(np.ascontiguousarray(map_raster.layers)).cast("B"))
+    return h.hexdigest()
 
 
 def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchGrid,

@@ -1,0 +1,40 @@
+"""Session 22: a query localized in a whole map's window gets eval's answer."""
+from __future__ import annotations
+
+import pytest
+
+from bevclassic.localizer import Localizer, load_inputs
+from bevclassic.presets import resolve
+
+
+@pytest.fixture(scope="module")
+def noisy_town(tmp_path_factory):
+    from bevclassic.dataset import Dataset
+    from bevclassic.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("s22") / "ds"
+    write_dataset(root, seed=31, samples=5, level="noisy", town_size_m=700.0)
+    return Dataset(root)
+
+
+def test_localize_map_gives_eval_s_answer_where_a_window_index_does_not(noisy_town):
+    """Localizer.localize_map (whole map, the window as a view of its index) equals localize_sample on every
+    sample: pose, cell, margin and p_2m; the index is built once for the map. A window index of the crop
+    (Localizer.localize without an index) does not see the map beyond the window and scores some cell margins
+    differently, so the two paths are not the same computation."""
+    ds = noisy_town
+    loc, ref = Localizer(resolve("fast")[1]), Localizer(resolve("fast")[1])
+    moved = 0
+    for i, s in enumerate(ds.samples):
+        want = ref.localize_sample(ds, s)
+        inputs, history = load_inputs(ds, s)
+        grid = ds.grid(s)
+        got = loc.localize_map(inputs, ds.load_map(s.map), grid, history=history)
+        assert got.pose is not None and want.pose is not None
+        assert (got.pose.x, got.pose.y, got.pose.yaw) == (want.pose.x, want.pose.y, want.pose.yaw), s.id
+        assert got.cell == want.cell and got.retrieval.margin == want.retrieval.margin and got.p_2m == want.p_2m
+        assert (got.timings["index"] > 0) == (i == 0)  # one map: built on the first call, kept after
+        window = ds.load_map(s.map).crop(grid.window)
+        crop = loc.localize(inputs, window, grid, history=history)
+        moved += abs(crop.retrieval.margin - want.retrieval.margin) > 1e-6
+    assert moved >= 1, moved
