@@ -104,12 +104,16 @@ def option_range(f: dataclasses.Field, tp: Any = None) -> Range | None:
 
 
 def check_options(obj, where: str = "config") -> None:
-    """Range-check every numeric field of a constructed config dataclass (for
-    ``__post_init__`` of configs that are also built directly, not only by
-    :func:`from_mapping`)."""
+    """Range-check every numeric field of a constructed config dataclass, and check that every
+    ``Literal`` field holds one of its choices (for ``__post_init__`` of configs that are also built
+    directly, not only by :func:`from_mapping`, whose coercion checks the choices of a mapping's values)."""
     hints = typing.get_type_hints(type(obj))
     for f in dataclasses.fields(obj):
-        _check_range(getattr(obj, f.name), f, hints[f.name], f"{where}.{f.name}")
+        value = getattr(obj, f.name)
+        if typing.get_origin(hints[f.name]) is typing.Literal and value not in typing.get_args(hints[f.name]):
+            choices = ", ".join(repr(a) for a in typing.get_args(hints[f.name]))
+            raise ConfigError(f"{where}.{f.name}: {value!r} is not one of {choices}")
+        _check_range(value, f, hints[f.name], f"{where}.{f.name}")
 
 
 def _numbers(value: Any, where: str) -> Iterator[tuple[str, Any]]:

@@ -29,7 +29,7 @@ from typing import Any, Literal, Mapping, Sequence
 import numpy as np
 
 from . import integrity, registry
-from .config import from_mapping, option, to_mapping
+from .config import check_options, from_mapping, option, to_mapping
 from .dataset import Hypothesis
 from .errors import ConfigError
 from .geometry import Pose2D
@@ -106,33 +106,21 @@ class LocalizerConfig:
     frames: int = option(1, ge=1)
     fuse: Literal["mean", "max"] = "mean"
     top_k: int = option(1, ge=1)
-    top_k_margin: float = 1.0
+    top_k_margin: float = option(1.0, ge=0.0, le=1.0)
     select: Literal["confidence", "ncc"] = "confidence"
-    select_min_gain: float = 0.0
-    distinct_radius: int = 1
-    min_confidence: float = 0.0
-    accept_p_2m: float = 0.9
+    select_min_gain: float = option(0.0, ge=0.0, le=1.0)
+    distinct_radius: int = option(1, ge=0)
+    min_confidence: float = option(0.0, ge=0.0, le=1.0)
+    accept_p_2m: float = option(0.9, ge=0.0, le=1.0)
     calibration: str = "auto"
 
     def __post_init__(self):
-        if self.frames < 1:
-            raise ValueError(f"frames must be >= 1, got {self.frames}")
-        if self.top_k < 1:
-            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
-        if not 0.0 <= self.select_min_gain <= 1.0:
-            raise ValueError(f"select_min_gain must be in [0, 1], got {self.select_min_gain}")
-        if not 0.0 <= self.top_k_margin <= 1.0:
-            raise ValueError(f"top_k_margin must be in [0, 1], got {self.top_k_margin}")
-        if self.distinct_radius < 0:
-            raise ValueError(f"distinct_radius must be >= 0, got {self.distinct_radius}")
-        if not 0.0 <= self.min_confidence <= 1.0:
-            raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
-        if not 0.0 <= self.accept_p_2m <= 1.0:
-            raise ValueError(f"accept_p_2m must be in [0, 1], got {self.accept_p_2m}")
+        # the ranges and choices above, for a config built directly too (from_mapping checks a mapping's)
+        check_options(self, "localizer")
         # a blank path (`--set calibration=` with the variable unset) read as "." and said the table was not found
         if not isinstance(self.calibration, str) or not self.calibration.strip():
-            raise ValueError(f"calibration must be 'auto', 'none' or the path of a p_2m table, got "
-                             f"{self.calibration!r}")
+            raise ConfigError(f"localizer.calibration: must be 'auto', 'none' or the path of a p_2m table, got "
+                              f"{self.calibration!r}")
 
     @classmethod
     def from_mapping(cls, data: Mapping | None) -> "LocalizerConfig":

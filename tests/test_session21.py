@@ -188,7 +188,7 @@ def test_a_blank_calibration_is_refused_naming_the_key():
 
     # `--set calibration=$TABLE` with TABLE unset: read as the path "." ("p_2m table not found: .")
     for blank in ("", "  "):
-        with pytest.raises(ValueError, match="calibration must be 'auto', 'none' or the path of a p_2m table"):
+        with pytest.raises(ValueError, match="calibration: must be 'auto', 'none' or the path of a p_2m table"):
             LocalizerConfig.from_mapping(resolve("fast", {"calibration": blank})[1])
 
 

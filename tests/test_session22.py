@@ -38,3 +38,21 @@ def test_localize_map_gives_eval_s_answer_where_a_window_index_does_not(noisy_to
         crop = loc.localize(inputs, window, grid, history=history)
         moved += abs(crop.retrieval.margin - want.retrieval.margin) > 1e-6
     assert moved >= 1, moved
+
+
+def test_localizer_config_built_directly_checks_its_choices_and_ranges_as_a_mapping_does():
+    """LocalizerConfig(select="bogus") was accepted and ran as "confidence"; frames=0 said another message than
+    the mapping's (review22a)."""
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import LocalizerConfig
+
+    for kw, msg in ((dict(select="bogus"), r"localizer\.select: 'bogus' is not one of 'confidence', 'ncc'"),
+                    (dict(fuse="sum"), r"localizer\.fuse: 'sum' is not one of 'mean', 'max'"),
+                    (dict(frames=0), r"localizer\.frames: 0 is out of range"),
+                    (dict(accept_p_2m=1.5), r"localizer\.accept_p_2m: 1\.5 is out of range")):
+        with pytest.raises(ConfigError, match=msg):
+            LocalizerConfig(**kw)
+        key, value = next(iter(kw.items()))
+        with pytest.raises(ConfigError, match=msg.split(":")[0]):
+            LocalizerConfig.from_mapping({key: value})
+    assert LocalizerConfig(select="ncc", fuse="max", frames=3).select == "ncc"
