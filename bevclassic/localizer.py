@@ -184,6 +184,11 @@ class LocalizationResult:
     latest : BEVRaster or None
         The current frame alone when history frames were fused into ``query`` (None
         otherwise): :mod:`bevclassic.integrity` checks that it agrees with the pose.
+    accepted : bool or None
+        The decision to use the pose, ``bevclassic localize``'s ACCEPT / REJECT: a pose exists and its
+        ``p_2m`` reaches the configuration's ``accept_p_2m``. None (UNRATED) when the configuration
+        estimates no p_2m (``calibration`` ``none``) or one no table was fitted for (a feature aligner:
+        :func:`bevclassic.integrity.uncalibrated_reason`), where no threshold on it means anything.
     """
 
     ok: bool
@@ -200,6 +205,7 @@ class LocalizationResult:
     p_2m: float = 0.0
     hypotheses: tuple[Hypothesis, ...] = ()
     latest: BEVRaster | None = None
+    accepted: bool | None = None
 
     def __repr__(self) -> str:
         # the default printed every field in a notebook: the retrieval's cell scores and debug arrays,
@@ -209,7 +215,7 @@ class LocalizationResult:
         scores = getattr(self.retrieval, "cell_scores", None)
         cells = "x".join(str(v) for v in getattr(scores, "shape", ())) or "no"
         query = "None" if self.query is None else "x".join(str(v) for v in self.query.layers.shape)
-        return (f"LocalizationResult(ok={self.ok}, pose={pose}, p_2m={self.p_2m:.3f}, "
+        return (f"LocalizationResult(ok={self.ok}, pose={pose}, p_2m={self.p_2m:.3f}, accepted={self.accepted}, "
                 f"confidence={self.confidence:.3f}, cell={self.cell}"
                 + (f", reason={self.reason!r}" if self.reason else "")
                 + f", retrieval: {len(self.retrieval.candidates)} candidates on {cells} cells, "
@@ -382,6 +388,7 @@ class Localizer:
             # p_2m and hypotheses from the evidence (never the truth); see bevclassic.integrity
             with watch("integrity"):
                 result = integrity.assess(result, window, self.config)
+            result = replace(result, accepted=self.decide(result))
             watch.times["total"] = watch.elapsed()
             return result
 
@@ -398,6 +405,14 @@ class Localizer:
             return finish(False, None, f"declined: confidence {best.confidence:.3f} < min_confidence "
                                        f"{self.config.min_confidence:.3f}", best.confidence, aligned, chosen)
         return finish(True, best.pose, "", best.confidence, aligned, chosen)
+
+    def decide(self, result: LocalizationResult) -> bool | None:
+        """ACCEPT (True) or REJECT (False) a result at ``accept_p_2m``; None (UNRATED) when this
+        configuration's p_2m is not a calibrated probability (see :attr:`LocalizationResult.accepted`)."""
+        c = self.config
+        if not integrity.estimates_p_2m(c) or integrity.uncalibrated_reason(c) is not None:
+            return None
+        return bool(result.pose is not None and result.p_2m >= c.accept_p_2m)
 
     def localize_map(self, inputs: SensorInput, map_raster: MapRaster, grid: SearchGrid, *,
                      history: Sequence[tuple[BEVRaster, Pose2D]] = ()) -> LocalizationResult:

@@ -56,3 +56,19 @@ def test_localizer_config_built_directly_checks_its_choices_and_ranges_as_a_mapp
         with pytest.raises(ConfigError, match=msg.split(":")[0]):
             LocalizerConfig.from_mapping({key: value})
     assert LocalizerConfig(select="ncc", fuse="max", frames=3).select == "ncc"
+
+
+def test_accepted_is_localize_s_decision_and_unrated_where_p_2m_is_not_calibrated(noisy_town):
+    """result.accepted: a pose with p_2m >= accept_p_2m; the threshold moves it; None under calibration none and
+    for a feature aligner, whose p_2m no table was fitted for (the README's rule ``ok and p_2m >= 0.9`` accepted
+    those)."""
+    ds = noisy_town
+    s = ds.samples[0]
+    r = Localizer(resolve("fast")[1]).localize_sample(ds, s)
+    assert r.pose is not None and r.accepted == (r.p_2m >= 0.9)
+    low = Localizer(resolve("fast", {"accept_p_2m": 0.0})[1]).localize_sample(ds, s)
+    high = Localizer(resolve("fast", {"accept_p_2m": 1.0})[1]).localize_sample(ds, s)
+    assert low.accepted is True and high.accepted == (high.p_2m >= 1.0)
+    assert Localizer(resolve("fast", {"calibration": "none"})[1]).localize_sample(ds, s).accepted is None
+    assert Localizer(resolve("paper-orb")[1]).localize_sample(ds, s).accepted is None
+    assert "accepted=" in repr(r)
