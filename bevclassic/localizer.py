@@ -170,7 +170,7 @@ class LocalizationResult:
     query : BEVRaster or None
         The (fused) query that was localized, for pictures. It makes a result about 1.1 MB at the paper's
         query size (2 with ``latest``): a script localizing many queries keeps what it needs (``pose``,
-        ``p_2m``, ``hypotheses``), not the results (10,000 of them held about 10 GB, probe21).
+        ``p_2m``, ``hypotheses``), not the results (10,000 of them hold about 10 GB).
     frames_used : int
         Frames fused into the query: the current one and the history frames that could reach it
         (:meth:`Localizer.fuse_history`); for a BEV built from sensors, which fuses no history query
@@ -303,9 +303,9 @@ class Localizer:
                               f"bc.presets.resolve for a JSON file or a run folder)")
         self.config = config if isinstance(config, LocalizerConfig) else LocalizerConfig.from_mapping(config)
         c = self.config
-        self.segmenter = _create("segmenter", c.segmenter)
-        self.retriever = _create("retriever", c.retriever)
-        self.aligner = _create("aligner", c.aligner)
+        self.segmenter = registry.create("segmenter", c.segmenter.name, c.segmenter.options)
+        self.retriever = registry.create("retriever", c.retriever.name, c.retriever.options)
+        self.aligner = registry.create("aligner", c.aligner.name, c.aligner.options)
         integrity.load_model(c)  # a missing or malformed p_2m table fails here, before any work
         self._cache = WindowCache()
         # localize_map's index of the most recent map, the map it was built from, and its digest
@@ -362,8 +362,8 @@ class Localizer:
             query = self.segmenter.segment(inputs)
         with watch("fuse"):
             # history frames carry query rasters, the kind of the sample's own `query`; into a BEV built from
-            # sensors instead they would mix another source (synth and the AV2 builder write map-made ones:
-            # frames=3 lifted a simulated lidar run from 66.7 to 100 % within 2 m, probe20)
+            # sensors instead they would mix another source (synth and the AV2 builder write map-made ones,
+            # which would make a sensor BEV look far better than its sensors are: probe20_notes.md)
             if self._bev_from_sensors(inputs.query is not None, inputs.sensors):
                 # such a BEV fuses no history query rasters; a lidar one accumulated its own earlier sweeps
                 fused = query
@@ -568,27 +568,3 @@ def load_inputs(dataset, sample, *, frames: int = 1) -> tuple[SensorInput, list[
     if frames > 1 and sample.history:
         history = dataset.load_history(sample, last=frames - 1)
     return inputs, history
-
-
-def _create(kind: str, stage: StageConfig):
-    try:
-        return registry.create(kind, stage.name, stage.options)
-    except ConfigError as e:
-        if stage.name == "learned" and kind == "retriever":
-            _import_learned()
-            return registry.create(kind, stage.name, stage.options)
-        raise e
-
-
-def _import_learned() -> None:
-    """The learned retriever lives in :mod:`bevclassic.learned` (torch); importing it
-    registers it, or raises the learned package's own message when torch is absent."""
-    import importlib
-
-    try:
-        importlib.import_module("bevclassic.learned")
-    except ModuleNotFoundError as e:
-        if e.name == "bevclassic.learned":
-            raise ConfigError("retriever 'learned' needs the bevclassic.learned package, which is "
-                              "not installed in this tree") from None
-        raise

@@ -22,11 +22,10 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "wr
 
 DEFAULT_PRESET = "fast"
 
-# The fine stage of ``fast`` aligns the top cell only (eval/results/fine.md, fine_notes.md): on
-# the tuning seeds (0-99) re-selecting a lower-ranked cell by placement NCC (``top_k`` 3,
-# ``select: ncc``, as before) lost a correct coarse answer and won none back, and aligning one
-# cell costs a third less. Inside the block the correlation aligner keeps the coarse pose's own
-# basin unless another hypothesis clearly wins (its ``seed_margin``).
+# The fine stage of ``fast`` aligns the top cell only: re-selecting a lower-ranked cell by placement
+# NCC loses correct coarse answers more often than it wins them, and costs more (fine_notes.md).
+# Inside the block the correlation aligner keeps the coarse pose's own basin unless another
+# hypothesis clearly wins (its ``seed_margin``).
 PRESETS: dict[str, dict] = {
     "fast": {
         # the sample's query raster, else its lidar (+ cameras): bevclassic.segmentation.auto
