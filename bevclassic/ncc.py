@@ -62,23 +62,25 @@ def template_spectrum(t: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return np.conj(a, out=a)
 
 
-def irfft2_head(spec: np.ndarray, shape: tuple[int, int], out: tuple[int, int]) -> np.ndarray:
+def irfft2_head(spec: np.ndarray, shape: tuple[int, int], out: tuple[int, int], *,
+                overwrite: bool = False) -> np.ndarray:
     """``irfft2(spec, s=shape)[..., :out[0], :out[1]]``, bit for bit, transforming only the rows kept.
 
     The inverse runs along the rows first (complex, every column), then along the columns
     for the first ``out[0]`` rows only; pocketfft's ``irfft2`` takes the same two passes and
     scales once at the end, as done here. A correlation keeps only its valid offsets, often a
     tenth of the FFT canvas, so most of the second pass (and, oddly, much of ``irfft2``'s own
-    overhead) is skipped.
+    overhead) is skipped. ``overwrite``: ``spec`` (a temporary of the caller's) may be
+    overwritten by the first pass, which then allocates no second spectrum (the same bits).
     """
     h, w = int(shape[0]), int(shape[1])
-    cols = sfft.ifft(spec, n=h, axis=-2, norm="forward", workers=1)[..., :out[0], :]
+    cols = sfft.ifft(spec, n=h, axis=-2, norm="forward", overwrite_x=overwrite, workers=1)[..., :out[0], :]
     r = sfft.irfft(cols, n=w, axis=-1, norm="forward", workers=1)[..., :out[1]]
     return r * r.dtype.type(1.0 / (h * w))
 
 
 def _corr(tspec: np.ndarray, mspec: np.ndarray, shape, out) -> np.ndarray:
-    return irfft2_head(tspec * mspec, shape, out)
+    return irfft2_head(tspec * mspec, shape, out, overwrite=True)
 
 
 def fast_shape(shape: tuple[int, int]) -> tuple[int, int]:
@@ -560,7 +562,7 @@ def joint_ncc(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray) -> np
     spectra[:, 0] = channel_sum(fq, spec.f_layers, live, conj=True)
     spectra[:, 1:c + 1] = np.conj(fm)[:, None] * spec.f_layers[None]
     spectra[:, c + 1] = np.conj(fm) * spec.f_sq[None]
-    sums = irfft2_head(spectra, spec.fft_shape, (oh, ow))
+    sums = irfft2_head(spectra, spec.fft_shape, (oh, ow), overwrite=True)
     num, sm, smm = sums[:, 0], sums[:, 1:c + 1], sums[:, c + 1]
     var = smm - (sm * sm).sum(axis=1) / np.maximum(n, 1.0)[:, None, None]
     return _finish(num, q_energy, n, var)
@@ -591,7 +593,7 @@ def _numerator(spec: MapSpectrum, templates: np.ndarray, masks: np.ndarray, alon
     qz, q_energy, n = _centred(templates, masks, alone)
     live = live_channels(qz)
     fq = padded_rfft2(qz[:, live], spec.fft_shape)
-    num = irfft2_head(channel_sum(fq, spec.f_layers, live, conj=True), spec.fft_shape, (oh, ow))
+    num = irfft2_head(channel_sum(fq, spec.f_layers, live, conj=True), spec.fft_shape, (oh, ow), overwrite=True)
     return num, q_energy, n
 
 
@@ -642,7 +644,7 @@ def map_variance(spec: MapSpectrum, mask: np.ndarray) -> np.ndarray:
     spectra = np.empty((k, c + 1) + fm.shape[1:], fm.dtype)
     spectra[:, :c] = fm[:, None] * spec.f_layers[None]
     spectra[:, c] = fm * spec.f_sq
-    sums = irfft2_head(spectra, spec.fft_shape, (oh, ow))
+    sums = irfft2_head(spectra, spec.fft_shape, (oh, ow), overwrite=True)
     n = np.maximum(masks.sum(axis=(1, 2)), np.float32(1.0))[:, None, None]
     return sums[:, c] - (sums[:, :c] * sums[:, :c]).sum(axis=1) / n
 

@@ -50,7 +50,7 @@ def matched_filter(map_hat_spec: np.ndarray, vals: np.ndarray, wts: np.ndarray, 
     live = _live(q)
     spec = template_spectrum(q[:, live], fft_shape)
     total = channel_sum(spec, map_hat_spec, live)
-    return irfft2_head(total, fft_shape, out_shape).astype(np.float32)
+    return irfft2_head(total, fft_shape, out_shape, overwrite=True).astype(np.float32)
 
 
 def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple[int, int], vals: np.ndarray,
@@ -89,7 +89,7 @@ def matched_filter_quarter(map_hat_specs: Sequence[np.ndarray], map_shape: tuple
         # only the placements that keep the template inside the turned canvas are transformed
         # back (the wrap-around rows are never kept); turned back, they start at the output's corner
         inside = (turned[0] - s + 1, turned[1] - s + 1)
-        full = np.rot90(irfft2_head(total, shape, inside), k, axes=(-2, -1))
+        full = np.rot90(irfft2_head(total, shape, inside, overwrite=True), k, axes=(-2, -1))
         out[k * q.shape[0]:(k + 1) * q.shape[0]] = full[:, :oh, :ow]
     return out
 
