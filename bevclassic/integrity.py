@@ -294,13 +294,15 @@ def _differs(a: Pose2D, b: Pose2D) -> bool:
 
 def _query_features(query, frames_used: int) -> dict:
     v = np.asarray(query.valid, bool)
-    n = int(v.sum())
+    n = int(np.count_nonzero(v))
     if n == 0:
         return {"valid_frac": 0.0, "structure": 0.0, "classes_seen": 0.0, "frames": float(frames_used)}
-    lay = query.layers[:, v] > 0.5
-    share = lay.mean(axis=1)
+    # counted in place, not gathered (``layers[:, v]`` copies every valid pixel of every class): the
+    # same shares, each a count over n
+    lay = (query.layers > 0.5) & v
+    share = np.count_nonzero(lay, axis=(1, 2)) / n
     other = [i for i, c in enumerate(query.classes) if c != "drivable_area"]
-    structure = float(lay[other].any(axis=0).mean()) if other else 0.0
+    structure = float(np.count_nonzero(lay[other].any(axis=0)) / n) if other else 0.0
     return {"valid_frac": float(v.mean()), "structure": math.log1p(100.0 * structure),
             "classes_seen": float((share > 0.002).sum()), "frames": math.log2(max(1, frames_used))}
 
