@@ -634,14 +634,23 @@ class PyramidRetriever:
                                  fft_shape=index.coarse_fft_shapes()[0], out_shape=pc.shape)
         surface = vol.max(0)
         coarse_cells = C.cell_pool(surface, pc)
+        return self._pairs_from_volume(vol, yaws, surface), surface, coarse_cells
 
-        # 2. peaks and their heading modes
+    def _pairs_from_volume(self, vol: np.ndarray, yaws: np.ndarray, surface: np.ndarray | None = None) -> list:
+        """Step 2: the coarse volume's (heading, row, col) peaks and their heading modes, as
+        ``(coarse score, i, j, yaw)`` pairs; ``surface`` = ``vol.max(0)`` when the caller has it."""
+        cfg = self.config
+        surface = vol.max(0) if surface is None else surface
         sep = math.radians(cfg.heading_separation_deg)
-        pairs = []  # (coarse score, i, j, yaw)
-        for i, j in C.nms_peaks(surface, cfg.peaks, cfg.nms_radius_m / cfg.coarse_resolution):
-            for yaw, s in C.heading_modes(vol[:, i, j], yaws, cfg.headings_per_peak, min_separation=sep):
+        pairs = []
+        peaks = C.nms_peaks(surface, cfg.peaks, cfg.nms_radius_m / cfg.coarse_resolution)
+        # every peak's heading profile in one array (the same modes as one profile at a time)
+        rows, cols = np.array(peaks, np.intp).reshape(-1, 2).T
+        modes = C.heading_modes_rows(vol[:, rows, cols].T, yaws, cfg.headings_per_peak, min_separation=sep)
+        for (i, j), found in zip(peaks, modes):
+            for yaw, s in found:
                 pairs.append((s, i, j, yaw))
-        return pairs, surface, coarse_cells
+        return pairs
 
     def _place_search(self, qc, qf, index: PyramidIndex, pc, weights, active, support) -> PlaceSearch | None:
         """The place search's first pass (:class:`~.place_search.PlaceSearch`): the coarse matched
