@@ -452,7 +452,8 @@ def warp_layers(layers: np.ndarray, dst_from_src: np.ndarray, dst_shape: tuple[i
 
 
 def rotated_stack(stack: np.ndarray, yaws: Sequence[float], *, dst_pixel_from_world: np.ndarray,
-                  src_pixel_from_ego: np.ndarray, dst_shape: tuple[int, int], per_call: int = 4) -> np.ndarray:
+                  src_pixel_from_ego: np.ndarray, dst_shape: tuple[int, int], per_call: int = 4,
+                  live: Sequence[int] | None = None) -> np.ndarray:
     """A (C, H, W) ego-frame stack drawn on a north-up canvas at each heading (bilinear).
 
     The ego sits at the canvas' world origin with heading ``yaw``; the same warp as
@@ -460,7 +461,8 @@ def rotated_stack(stack: np.ndarray, yaws: Sequence[float], *, dst_pixel_from_wo
     ``per_call`` channels go through one ``cv2.warpAffine`` call: 4 (its most) is fastest on
     small canvases, where the per-call cost dominates; 1 gives exactly ``warp_layers``' values
     (cv2's multi-channel path differs from its one-channel path by float rounding) and skips
-    channels that are zero everywhere (their warp is zero).
+    channels that are zero everywhere (their warp is zero); ``live``: those that are not, when the
+    caller knows them already (a stack warped at many headings, batch by batch).
 
     Returns
     -------
@@ -474,7 +476,7 @@ def rotated_stack(stack: np.ndarray, yaws: Sequence[float], *, dst_pixel_from_wo
     c = stack.shape[0]
     h, w = int(dst_shape[0]), int(dst_shape[1])
     if per_call == 1:
-        live = [k for k in range(c) if stack[k].any()]
+        live = [k for k in range(c) if stack[k].any()] if live is None else list(live)
         out = np.zeros((len(yaws), c, h, w), np.float32)
     else:
         # channels last, in groups of 4

@@ -80,3 +80,23 @@ def test_coarse_pairs_take_each_peaks_own_heading_modes():
             want.append((s, i, j, yaw))
     assert len(want) > cfg.peaks  # several modes per peak
     assert r._pairs_from_volume(vol, yaws) == want
+
+
+def test_rotated_stack_given_its_live_planes_draws_the_same_warps():
+    # the aligner finds a level's live planes once and passes them with every batch of headings
+    from bevclassic.alignment._search import live_planes, rotate_stacked_query, stacked_query
+    from bevclassic.geometry import MapFrame
+
+    rng = np.random.default_rng(5)
+    qframe = EgoFrame.square(30.0, 0.5)
+    layers = (rng.random((4, *qframe.shape)) > 0.6).astype(np.float32)
+    layers[2] = 0.0  # a class the query never saw
+    valid = (rng.random(qframe.shape) > 0.2).astype(np.float32)
+    stack = stacked_query(layers, valid)
+    assert live_planes(stack) == (0, 1, 3, 4)
+    canvas = MapFrame((-22.0, -22.0, 22.0, 22.0), 0.5)
+    yaws = np.radians([0.0, 17.3, 181.0])
+    want = rotate_stacked_query(stack, qframe, yaws, canvas)
+    got = rotate_stacked_query(stack, qframe, yaws, canvas, live_planes(stack))
+    assert all(np.array_equal(a, b) for a, b in zip(got, want))
+    assert not got[0][:, 2].any() and got[0][:, [0, 1, 3]].any()

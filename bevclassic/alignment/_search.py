@@ -24,8 +24,8 @@ from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
-           "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "stacked_query", "rotate_stacked_query",
-           "rotate_masks", "area_resize", "query_to_window_transform",
+           "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "stacked_query", "live_planes",
+           "rotate_stacked_query", "rotate_masks", "area_resize", "query_to_window_transform",
            "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
 
 
@@ -241,20 +241,28 @@ def stacked_query(layers: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.concatenate([layers * valid[None], valid[None]]).astype(np.float32, copy=False)
 
 
-def rotate_stacked_query(stack: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame
-                         ) -> tuple[np.ndarray, np.ndarray]:
+def live_planes(stack: np.ndarray) -> tuple[int, ...]:
+    """The planes of a :func:`stacked_query` that are not zero everywhere (the others' warps are
+    zero): found once for all the headings it is warped at."""
+    return tuple(k for k in range(len(stack)) if stack[k].any())
+
+
+def rotate_stacked_query(stack: np.ndarray, qframe: EgoFrame, yaws, canvas: MapFrame,
+                         live: tuple[int, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`rotate_queries` of a :func:`stacked_query`; the layers returned are a view of the
-    warp buffer (divided in place there: no second buffer of that size)."""
+    warp buffer (divided in place there: no second buffer of that size). ``live``: its
+    :func:`live_planes`, when the caller has them."""
     from ..geometry import rotated_stack
 
+    live = live_planes(stack) if live is None else live
     out = rotated_stack(stack, yaws, dst_pixel_from_world=canvas.pixel_from_world(),
-                        src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1)
+                        src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=canvas.shape, per_call=1, live=live)
     n = len(stack) - 1
     v = out[:, -1]
     mask = (v > 0.5).astype(np.float32)
     v_safe = np.maximum(v, np.float32(1e-6))
     for k in range(n):
-        if stack[k].any():  # a class the query never saw stays 0 (rotated_stack skips its warp)
+        if k in live:  # a class the query never saw stays 0 (rotated_stack skips its warp)
             # divided everywhere, then zeroed outside the mask: the same quotients as a masked
             # ``np.divide(where=)``, which runs element by element, ten times slower
             np.divide(out[:, k], v_safe, out=out[:, k])

@@ -80,9 +80,9 @@ from ..registry import register
 from ..stages import Alignment, Candidate
 from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc_centre_var
 from ..retrieval._common import parabola, peak_offset
-from ._search import (SearchRegion, canvas_ncc, common_classes, map_canvas, query_at, query_to_window_transform,
-                      rotate_masks, rotate_stacked_query, rotated_canvas_frame, search_region, seed_headings,
-                      stacked_query, valid_radius_m)
+from ._search import (SearchRegion, canvas_ncc, common_classes, live_planes, map_canvas, query_at,
+                      query_to_window_transform, rotate_masks, rotate_stacked_query, rotated_canvas_frame,
+                      search_region, seed_headings, stacked_query, valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
            "correlation_search", "placement_ncc", "last_level_peak_near", "last_level_along_road"]
@@ -123,6 +123,8 @@ class _Level:
     #: the layers weighted by the validity, then the validity (``_search.stacked_query``): what each
     #: heading's rotation warps, built once per query and level
     stack: np.ndarray | None = None
+    #: the stack's planes that are not zero everywhere (``_search.live_planes``), found once too
+    live: tuple[int, ...] | None = None
 
     @property
     def half_m(self) -> float:
@@ -169,11 +171,12 @@ def _prepare_level(query: BEVRaster, classes, resolution: float, weights: np.nda
         disc = (np.hypot(uv[None, :], uv[:, None]) <= mark_reach_m).astype(np.float32)
         marking = (mark_idx, disc)
     layers = layers.astype(np.float32)
-    return _Level(resolution, layers, valid, qframe, canvas, blur_m, marking, stacked_query(layers, valid))
+    stack = stacked_query(layers, valid)
+    return _Level(resolution, layers, valid, qframe, canvas, blur_m, marking, stack, live_planes(stack))
 
 
 def _templates(level: _Level, yaws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return rotate_stacked_query(level.stack, level.qframe, yaws, level.canvas)
+    return rotate_stacked_query(level.stack, level.qframe, yaws, level.canvas, level.live)
 
 
 def _surfaces(level: _Level, yaws: np.ndarray, spec: MapSpectrum, batch: int,
