@@ -479,9 +479,8 @@ def rotated_stack(stack: np.ndarray, yaws: Sequence[float], *, dst_pixel_from_wo
         live = [k for k in range(c) if stack[k].any()] if live is None else list(live)
         out = np.zeros((len(yaws), c, h, w), np.float32)
     else:
-        # channels last, in groups of 4
-        hwc = np.ascontiguousarray(stack.transpose(1, 2, 0))
-        groups = [(g, np.ascontiguousarray(hwc[..., g:g + 4])) for g in range(0, c, 4)]
+        # channels last, in groups of 4 (each group transposed from the stack: one copy, not two)
+        groups = [(g, np.ascontiguousarray(stack[g:g + 4].transpose(1, 2, 0))) for g in range(0, c, 4)]
         out = np.empty((len(yaws), c, h, w), np.float32)
     src_from_pixel = np.linalg.inv(src_pixel_from_ego)
     kw = dict(flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)

@@ -100,3 +100,31 @@ def test_rotated_stack_given_its_live_planes_draws_the_same_warps():
     got = rotate_stacked_query(stack, qframe, yaws, canvas, live_planes(stack))
     assert all(np.array_equal(a, b) for a, b in zip(got, want))
     assert not got[0][:, 2].any() and got[0][:, [0, 1, 3]].any()
+
+
+@pytest.mark.parametrize("channels", [3, 4, 7, 9])
+def test_rotated_stack_in_groups_of_four_warps_as_the_channels_last_stack(channels):
+    # each group of 4 is transposed from the stack on its own: the same warps as groups cut from the
+    # whole stack transposed channels last (the form before session 22), group sizes 4 + 3, 4 + 4 + 1 too
+    import cv2
+
+    from bevclassic.geometry import CV_FROM_CONTINUOUS, MapFrame, rotated_stack
+
+    rng = np.random.default_rng(channels)
+    qframe = EgoFrame.square(20.0, 0.5)
+    stack = rng.random((channels, *qframe.shape)).astype(np.float32)
+    tframe = MapFrame((-12.0, -12.0, 12.0, 12.0), 0.5)
+    yaws = [0.3, 2.0]
+    got = rotated_stack(stack, yaws, dst_pixel_from_world=tframe.pixel_from_world(),
+                        src_pixel_from_ego=qframe.pixel_from_ego(), dst_shape=tframe.shape)
+    hwc = np.ascontiguousarray(stack.transpose(1, 2, 0))
+    inv = np.linalg.inv(CV_FROM_CONTINUOUS)
+    for i, yaw in enumerate(yaws):
+        cs, sn = math.cos(yaw), math.sin(yaw)
+        rot = np.array([[cs, -sn, 0.0], [sn, cs, 0.0], [0.0, 0.0, 1.0]])
+        m = (CV_FROM_CONTINUOUS @ (tframe.pixel_from_world() @ rot @ np.linalg.inv(qframe.pixel_from_ego())) @ inv)[:2]
+        for g in range(0, channels, 4):
+            part = cv2.warpAffine(np.ascontiguousarray(hwc[..., g:g + 4]), m, tframe.shape[::-1],
+                                  flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            want = part.transpose(2, 0, 1) if part.ndim == 3 else part[None]
+            assert np.array_equal(got[i, g:g + 4], want)
