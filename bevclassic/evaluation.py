@@ -8,6 +8,12 @@
     report.md          the paper's tables for this run, paper numbers beside
     *.png              error CDF, error histogram, robustness curve, score heat maps
 
+A call is finished when its metrics.json is written: the plots and report.md are written before it, and
+config.json (rewritten as each call starts) and metrics.json carry the same ``call`` id. A folder whose two
+ids differ (or whose metrics.json is missing) holds a call that stopped before it finished, whatever an
+earlier call left there; :func:`bevclassic.report.load_run` (``eval-compare``) says so, and the same
+command run again finishes it.
+
 Resumable: samples already in predictions.jsonl are skipped (a torn last line is
 repaired first), so a killed run restarted with the same command loses no finished
 sample and duplicates none. A sample that fails or raises is written with
@@ -42,6 +48,7 @@ import sys
 import time
 import traceback
 import unicodedata
+import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -528,7 +535,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         # a folder holding predictions and no config.json: its lines are taken as this run's (the documented way
         # to score another tool's predictions), so which of them this run did not write is said below
         foreign = not (out / CONFIG_FILE).exists()
-        for text in _check_config(out, {"preset": label, "localizer": cfg,
+        # metrics.json of this call carries the same id: an earlier call's metrics (and report) beside this
+        # call's config.json, or a call stopped while it drew its plots, did read as a finished run
+        call = {"id": uuid.uuid4().hex[:16], "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        for text in _check_config(out, {"preset": label, "localizer": cfg, "call": call,
                                         "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
                                         "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}):
             tell(text)
@@ -595,7 +605,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         preds = read_predictions(pred_path)
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
-                           plots=plots, wall_s=wall, workers=workers, new=len(todo))
+                           plots=plots, wall_s=wall, workers=workers, new=len(todo), call=call["id"])
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
     if metrics.get("p_2m_uncalibrated"):
         tell(f"p_2m is not calibrated here: {metrics['p_2m_uncalibrated']}")
@@ -810,8 +820,9 @@ def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:
 
 def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: Sequence[str], label: str,
                config: dict, plots: bool = True, wall_s: float | None = None, workers: int = 1,
-               new: int = 0) -> list[Path]:
-    """Write metrics.json, report.md and plots for a run folder from its predictions."""
+               new: int = 0, call: str | None = None) -> list[Path]:
+    """Write the plots, report.md and, last, metrics.json (with ``call``, the id config.json records for
+    this call) for a run folder from its predictions: a metrics.json of this call says the rest is written."""
     from . import metrics as M
     from .integrity import estimates_p_2m
     from .report import write_report
@@ -852,9 +863,8 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             key = str(p.extra.get("reason", "unknown")).split(":")[0]
             failures[key] = failures.get(key, 0) + 1
     metrics["failures"] = failures
-    files = []
-    atomic_write_text(out / METRICS_FILE, json.dumps(metrics, indent=2) + "\n")
-    files.append(out / METRICS_FILE)
+    if call is not None:
+        metrics["call"] = call
     pictures: list[Path] = []
     if plots:
         from .plots import write_plots
@@ -865,9 +875,11 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
 
     # an earlier call's plot (other samples; --no-plots now) would pass for this run's
     remove_stale(out, set(PLOT_FILES), [p.name for p in pictures])
-    files.append(write_report(out / REPORT_FILE, metrics, config=config, label=label,
-                              dataset=str(ds.root), pictures=[p.name for p in pictures]))
-    return files + pictures
+    report = write_report(out / REPORT_FILE, metrics, config=config, label=label, dataset=str(ds.root),
+                          pictures=[p.name for p in pictures])
+    # last: a SIGTERM while the plots were drawn left metrics.json without report.md, read as a finished run
+    atomic_write_text(out / METRICS_FILE, json.dumps(metrics, indent=2) + "\n")
+    return [out / METRICS_FILE, report] + pictures
 
 
 def run_summary(metrics: dict) -> list[tuple[str, str]]:

@@ -241,10 +241,26 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
         if not isinstance(out[-1], dict):
             raise InputError(f"must be a JSON object, got {type(out[-1]).__name__}", file=p)
     _check_metrics(out[0], folder / "metrics.json")
+    unfinished = _unfinished(folder, *out)
+    if unfinished:
+        raise InputError(f"unfinished: {unfinished}; run the same eval command again to finish it (it resumes)",
+                         file=folder)
     if not isinstance(out[1].get("localizer", {}), dict):  # {"localizer": 5}: an AttributeError traceback
         raise InputError(f"must be an object of localizer options, got {out[1]['localizer']!r:.40}",
                          file=folder / "config.json", key="localizer")
     return out[0], out[1]
+
+
+def _unfinished(folder: Path, metrics: dict, record: dict) -> str:
+    """Why the run folder's last eval call did not finish (bevclassic.evaluation's ``call`` ids), or ""."""
+    call = record.get("call")
+    if isinstance(call, dict) and metrics.get("call") != call.get("id"):
+        # config.json is rewritten as a call starts, metrics.json written last as it ends
+        return (f"the eval started at {call.get('started', '?')} (config.json) stopped before it wrote its "
+                f"metrics.json (the metrics.json and report.md there, if any, are an earlier call's)")
+    if not (folder / "report.md").is_file():  # a folder of a version that wrote metrics.json first
+        return "metrics.json without report.md: the eval that wrote it stopped before it wrote its report"
+    return ""
 
 
 #: what :func:`compare_table` reads of every split of metrics.json
