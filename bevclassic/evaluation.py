@@ -374,9 +374,9 @@ def _drop_lines(path: Path, ids: set[str]) -> None:
 def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                outcome: str = "nothing was localized", retriever=None) -> dict[str, int]:
     """Stop before any work when the segmenter cannot run on the samples (a dataset without
-    sensors under ``--preset fusion``), or ``retriever`` cannot score their grids (a learned model of
-    other cells: its ``grid_problem``); returns {segmenter used: samples}. ``validate --preset``
-    runs the same check (``outcome``: what the refusal means there)."""
+    sensors under ``--preset fusion``), or ``retriever`` cannot read the dataset's classes or score their grids
+    (a learned model of other classes or cells: its ``classes_problem`` / ``grid_problem``); returns {segmenter
+    used: samples}. ``validate --preset`` runs the same check (``outcome``: what the refusal means there)."""
     from .segmentation.auto import plan
 
     name = cfg["segmenter"]["name"]
@@ -387,6 +387,11 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                            f"sample(s) lack (first: id {first.id!r}); {outcome}. Pick a "
                            f"segmenter that fits the data, e.g. --set segmenter.name=auto",
                            file=ds.root / "samples.jsonl", line=first.line, key="sensors")
+    classes_problem = getattr(retriever, "classes_problem", None)
+    problem = classes_problem(ds.classes) if classes_problem is not None else None
+    if problem:
+        raise DatasetError(f"retriever '{cfg['retriever']['name']}': {problem}; {outcome}",
+                           file=ds.root / "dataset.json", key="classes")
     grid_problem = getattr(retriever, "grid_problem", None)
     if grid_problem is not None:
         problems = []
@@ -506,8 +511,11 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     # in memory anyway, mapindex.MapIndexStore)
     from .mapindex import one_sample_map, samples_per_map
 
-    # a learned retriever reads its model's classes, whatever they are called (learned.data.classes_problem)
-    unread = None if cfg["retriever"]["name"] == "learned" else unread_classes_problem(ds.classes)
+    # a retriever that reads classes of its own (a learned model's, whatever they are called) says what it lacks
+    # through its classes_problem (_preflight); the others pick layers by raster.CLASSES. Told by the stage, not
+    # by the preset's name: a user's preset of the learned retriever was given the note of the others
+    reads_own = getattr(retriever, "classes_problem", None) is not None
+    unread = None if reads_own else unread_classes_problem(ds.classes)
     if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
         tell(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     uses = samples_per_map(ds.samples)

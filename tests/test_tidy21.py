@@ -189,13 +189,13 @@ def test_a_learned_model_of_other_classes_is_refused_naming_them_and_the_model(t
     capsys.readouterr()
     assert main(["eval", str(other), "--preset", "learned", "--set", f"retriever.options.model={model}",
                  "--out", str(tmp_path / "run"), "--no-plots", "-q"]) == 1
-    said = (f"{model}, key 'classes': the model was trained on classes drivable_area, ped_crossing, walkway, "
-            f"stop_line, carpark_area, divider; the data has no 'divider' (its classes: drivable_area, ped_crossing, "
-            f"walkway, stop_line, carpark_area, lane_line; the model does not read 'lane_line')")
+    # refused before any work since tidy22 (it was an error row per sample): tests/test_tidy22.py
+    said = (f"key 'classes': retriever 'learned': the model {model} was trained on classes drivable_area, "
+            f"ped_crossing, walkway, stop_line, carpark_area, divider; the data has no 'divider' (its classes: "
+            f"drivable_area, ped_crossing, walkway, stop_line, carpark_area, lane_line; the model does not read "
+            f"'lane_line')")
     err = capsys.readouterr().err
-    assert "3 of 3 sample(s) ended in an error" in err and f"InputError: {said[:150]}" in err  # eval cuts it short
-    rows = [json.loads(t) for t in (tmp_path / "run" / "predictions.jsonl").read_text().splitlines()]
-    assert len(rows) == 3 and all(not r["ok"] and said in r["reason"] for r in rows)
+    assert said in err and not (tmp_path / "run").exists()
     # training on both, or scoring the model on the other: refused naming that dataset's dataset.json
     with pytest.raises(DatasetError) as e:
         train([Dataset(query_set), Dataset(other)], config=TrainConfig(epochs=1), max_steps=1)

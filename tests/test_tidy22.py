@@ -72,3 +72,68 @@ def test_a_call_stopped_mid_way_is_not_read_as_the_earlier_calls_finished_run(sm
     bc.evaluate(small_dataset, out, plots=False)
     assert load_run(out)[0]["splits"]["overall"]["n"] == 3
 
+
+# --- a learned model of other classes: refused before any work; the unread-classes note by the stage --------
+def _with_classes(src: Path, dst: Path, names) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    head = json.loads((dst / "dataset.json").read_text())
+    head["classes"] = [names.get(c, c) for c in head["classes"]]
+    (dst / "dataset.json").write_text(json.dumps(head))
+    return dst
+
+
+def _model(path: Path, classes) -> Path:
+    from bevclassic.learned.nets import CrossAttentionRetriever, ModelConfig, save_model
+
+    save_model(path, CrossAttentionRetriever(ModelConfig(backbone="pool", cells=10, dim=32, heads=8), tuple(classes)))
+    return path
+
+
+def test_a_learned_model_of_other_classes_stops_eval_and_validate_before_any_work(small_dataset, tmp_path, capsys):
+    """tidy21: `learned.data.classes_problem` refused each sample as an error row (exit 1 after localizing
+    nothing, a run folder of error rows), and validate --preset said nothing. Now it is eval's preflight."""
+    pytest.importorskip("torch")
+    from bevclassic.cli import main
+    from bevclassic.raster import CLASSES
+
+    model = _model(tmp_path / "m.pt", ["lane_line" if c == "divider" else c for c in CLASSES])
+    argv = ["--preset", "learned", "--set", f"retriever.options.model={model}"]
+    out = tmp_path / "r"
+    assert main(["eval", str(small_dataset), "--out", str(out), "-q", "--no-plots", *argv]) == 1
+    said = (f"{small_dataset / 'dataset.json'}, key 'classes': retriever 'learned': the model {model} was trained on "
+            f"classes drivable_area, ped_crossing, walkway, stop_line, carpark_area, lane_line; the data has no "
+            f"'lane_line' (its classes: drivable_area, ped_crossing, walkway, stop_line, carpark_area, divider; the "
+            f"model does not read 'divider'): train a model on this data's classes")
+    err = capsys.readouterr().err
+    assert f"{said}; nothing was localized" in err and not out.exists()
+    assert main(["validate", str(small_dataset), *argv]) == 1
+    assert f"{said}; eval with this config would localize nothing" in capsys.readouterr().err
+
+
+def test_the_unread_classes_note_is_left_out_for_a_retriever_that_reads_its_models_classes(small_dataset, tmp_path):
+    """review21b: the note ("the presets but `learned` decline every sample; rename them") was left out by the
+    retriever's name "learned": the same retriever registered under another name was told to rename classes its
+    model reads. The pyramid retriever is still told."""
+    pytest.importorskip("torch")
+    import bevclassic as bc
+    from bevclassic import registry
+    from bevclassic.config import parse_overrides
+    from bevclassic.learned.retriever import LearnedRetriever
+    from bevclassic.presets import resolve
+
+    names = {"drivable_area": "road", "ped_crossing": "xing", "walkway": "sidewalk", "stop_line": "stop",
+             "carpark_area": "parking", "divider": "lane"}
+    other = _with_classes(small_dataset, tmp_path / "other", names)
+    model = _model(tmp_path / "m.pt", names.values())
+    registry.register("retriever", "tidy22_learned")(type("Mine", (LearnedRetriever,), {}))
+    try:
+        _, cfg = resolve("learned", parse_overrides([f"retriever.options.model={model}",
+                                                     "retriever.name=tidy22_learned"]))
+        run = bc.evaluate(other, tmp_path / "r", cfg, limit=1, plots=False)
+    finally:
+        registry._registry["retriever"].pop("tidy22_learned")
+    assert run.errors == 0 and not [n for n in run.notes if "rename them in dataset.json" in n], run.notes
+    plain = bc.evaluate(other, tmp_path / "p", bc.preset("fast"), limit=1, plots=False)
+    assert [n for n in plain.notes if "rename them in dataset.json" in n]

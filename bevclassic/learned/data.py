@@ -102,8 +102,9 @@ def downsample_map(window: MapRaster, resolution: float) -> tuple[np.ndarray, Ma
     return np.concatenate([stack, np.ones((1, h, w), np.float32)]), frame
 
 
-def classes_problem(model_classes: Sequence[str], classes: Sequence[str]) -> str | None:
-    """Why inputs of ``classes`` do not fit a model of ``model_classes``, or None.
+def classes_problem(model_classes: Sequence[str], classes: Sequence[str], *, model: str = "") -> str | None:
+    """Why inputs of ``classes`` do not fit a model of ``model_classes`` (the model file ``model``, named when
+    given), or None.
 
     Inputs are matched to the model's classes by name: a model class the data lacks would be an empty input
     channel (a model trained with ``divider`` scored ``lane_line`` data without a word, probe20).
@@ -112,7 +113,8 @@ def classes_problem(model_classes: Sequence[str], classes: Sequence[str]) -> str
     if not missing:
         return None
     unread = [c for c in classes if c not in model_classes]
-    return (f"the model was trained on classes {', '.join(model_classes)}; the data has no "
+    named = f" {model}" if model else ""
+    return (f"the model{named} was trained on classes {', '.join(model_classes)}; the data has no "
             f"{', '.join(repr(c) for c in missing)} (its classes: {', '.join(classes)}"
             + (f"; the model does not read {', '.join(repr(c) for c in unread)}" if unread else "")
             + "): train a model on this data's classes")

@@ -7,7 +7,7 @@ needs torch (``pip install 'bevclassic[learned]'``) and a model file written by
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -112,6 +112,13 @@ class LearnedRetriever:
             return None
         return (f"the model predicts a {rows} x {cols} grid but the dataset asks for {grid.rows} x {grid.cols} "
                 f"(grid_cells / cell_m)")
+
+    def classes_problem(self, classes: Sequence[str]) -> str | None:
+        """Why the model cannot read data of ``classes`` (it reads the classes it was trained on, by name), or
+        None. eval and ``validate --preset`` ask it once before any work: each sample was an error row."""
+        from .data import classes_problem
+
+        return classes_problem(self.model.classes, classes, model=self.config.model)
 
     def prepare(self, window: MapRaster, grid: SearchGrid) -> LearnedIndex:
         """Grid tokens of one map window (computed once, reused for every query)."""
