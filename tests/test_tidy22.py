@@ -137,3 +137,29 @@ def test_the_unread_classes_note_is_left_out_for_a_retriever_that_reads_its_mode
     assert run.errors == 0 and not [n for n in run.notes if "rename them in dataset.json" in n], run.notes
     plain = bc.evaluate(other, tmp_path / "p", bc.preset("fast"), limit=1, plots=False)
     assert [n for n in plain.notes if "rename them in dataset.json" in n]
+
+
+# --- the CLI's empty-path check: an argparse type of each path argument, no list kept beside the parser -------
+def test_a_path_argument_declared_with_the_cli_path_type_refuses_an_empty_path(monkeypatch, capsys):
+    """review21b: the check walked argparse's private `_actions` and kept its own list of path arguments'
+    names, so a new command's path argument was not checked. Any argument of `type=cli.path` is, by that."""
+    import importlib.machinery
+    import sys
+    import types
+
+    import bevclassic.cli as cli
+
+    mod = types.ModuleType("tidy22_command")
+    mod.__spec__ = importlib.machinery.ModuleSpec("tidy22_command", None)
+    mod.add_arguments = lambda p: p.add_argument("--table", type=cli.path, required=True)
+    mod.run = lambda args: 0
+    monkeypatch.setitem(sys.modules, "tidy22_command", mod)
+    monkeypatch.setitem(cli.SUBCOMMANDS, "tidy22", ("tidy22_command", "a command of this test"))
+    assert cli.main(["tidy22", "--table", "t.md"]) == 0
+    assert cli.main(["tidy22", "--table", " "]) == 2
+    assert capsys.readouterr().err == ("bevclassic tidy22: error: argument --table: an empty path (an unset "
+                                       "variable in a script?)\n")
+    assert cli.main(["tidy22", "--table", "", "--json"]) == 2
+    out = capsys.readouterr().out
+    assert json.loads(out) == {"error": "argument --table: an empty path (an unset variable in a script?)",
+                               "exit_code": 2}

@@ -62,6 +62,25 @@ def whole_number(text: str, what: str, *, lo: int, hi: int | None = None) -> int
     return v
 
 
+def path(text: str) -> str:
+    """argparse type of every argument that names a file or folder (a preset too, which may be one): a path given
+    as an empty (or blank) string is a usage error. "" is the working folder to ``Path``: ``eval --out ""`` wrote
+    a run there, ``--preset ""`` ran the default, ``index --out ""`` and ``presets --write ""`` were taken as not
+    given."""
+    from .._io import is_empty_path
+
+    if is_empty_path(text):
+        raise argparse.ArgumentTypeError(_empty_path_text())
+    return text
+
+
+def _empty_path_text() -> str:
+    """What :func:`path` says, after argparse's "argument NAME: " (the library's message for an empty path)."""
+    from .._io import empty_path_message
+
+    return empty_path_message("").removeprefix(": ")
+
+
 def add_allow_outside(p) -> None:
     """``--allow-outside-paths``: the flag the dataset reader's refusal of such a path names, on
     every command that opens a dataset."""
@@ -89,11 +108,23 @@ class UsageExit(SystemExit):
         self.message = message
 
 
+class EmptyPathExit(UsageExit):
+    """A path argument given as "" (:func:`path`): said by :func:`main` as the command's failure, exit 2, with
+    ``--json`` in the command's own shape (a script's unset variable, not a mistyped command line)."""
+
+    def __init__(self, command: str, message: str):
+        super().__init__(message)
+        self.command = command
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse's parser, whose usage error keeps its message (for the ``--json`` object); what it
     prints and its exit code are argparse's own."""
 
     def error(self, message):
+        words = self.prog.split()
+        if message.endswith(f": {_empty_path_text()}") and len(words) > 1:  # a command's path (path())
+            raise EmptyPathExit(words[1], message)
         self.print_usage(sys.stderr)
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise UsageExit(message)
@@ -127,32 +158,6 @@ def build_parser() -> argparse.ArgumentParser:
         # argument definitions live in the module; import it only to build this parser
         importlib.import_module(mod).add_arguments(sp)
     return p
-
-
-#: the arguments of every command that name a file or folder
-_PATH_ARGUMENTS = {"out", "dataset", "datasets", "preset", "runs", "source", "target", "val", "write",
-                   "backbone_weights", "logdir", "map", "dataroot"}
-
-
-def _empty_path_argument(parser: argparse.ArgumentParser, args) -> str | None:
-    """The name of a path argument given as an empty (or blank) string, as its command spells it, or None.
-    "" is the working folder to ``Path``: ``eval --out ""`` wrote a run there, ``--preset ""`` ran the default,
-    ``index --out ""`` and ``presets --write ""`` were taken as not given."""
-    def actions(p):
-        for a in p._actions:
-            if isinstance(a, argparse._SubParsersAction):
-                for sub in a.choices.values():
-                    yield from actions(sub)
-            else:
-                yield a
-    from .._io import is_empty_path
-
-    names = {a.dest: (a.option_strings[0] if a.option_strings else a.dest) for a in actions(parser)}
-    for dest in sorted(_PATH_ARGUMENTS & set(vars(args))):
-        value = getattr(args, dest)
-        if any(is_empty_path(v) for v in (value if isinstance(value, list) else [value])):
-            return names.get(dest, dest)
-    return None
 
 
 class Terminated(BaseException):
@@ -215,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+    except EmptyPathExit as e:  # `--out "$OUT"` with OUT unset
+        return failed(argparse.Namespace(command=e.command, json=_asks_json(argv)), e.message, 2)
     except UsageExit as e:  # argparse's usage line and message were printed, and its exit code stays
         if _asks_json(argv):
             _json_error(e.message, e.code)
@@ -224,11 +231,6 @@ def main(argv: list[str] | None = None) -> int:
         if _asks_json(argv):
             _json_error("no command given", 2)
         return 2
-    empty = _empty_path_argument(parser, args)
-    if empty:  # `--out "$OUT"` with OUT unset: "" is the working folder to every path call
-        from .._io import empty_path_message
-
-        return failed(args, empty_path_message(f"argument {empty}"), 2)
     module = importlib.import_module(args._module)
     previous = None
     try:

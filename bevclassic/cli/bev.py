@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import add_verbosity, non_negative_int
+from . import add_verbosity, non_negative_int, path
 
 
 def _camera_hooks():
@@ -41,12 +41,12 @@ def _camera_hooks():
 
 
 def add_arguments(p):
-    p.add_argument("source", help="a point-cloud file (.pcd.bin, .bin, .npy, .npz, .pcd, .ply, .feather) "
+    p.add_argument("source", type=path, help="a point-cloud file (.pcd.bin, .bin, .npy, .npz, .pcd, .ply, .feather) "
                                   "or a dataset folder (then --id)")
     from . import add_allow_outside
 
     add_allow_outside(p)
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", type=path, required=True, help="output folder")
     p.add_argument("--format", default=None,
                    help="lidar format of a file: nuscenes_bin, kitti_bin, npy, npz, pcd, ply, feather "
                         "(default: from the file name)")

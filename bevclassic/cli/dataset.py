@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 import time
 
-from . import non_negative_int, positive_int
+from . import non_negative_int, path, positive_int
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
 MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
@@ -21,7 +21,7 @@ def add_arguments(p):
 
     text = "nuScenes keyframes by the paper's protocol"
     n = sub.add_parser("nuscenes", help=text, description=text)
-    n.add_argument("--dataroot", required=True, help="nuScenes root (tables, samples/, maps/expansion/)")
+    n.add_argument("--dataroot", type=path, required=True, help="nuScenes root (tables, samples/, maps/expansion/)")
     n.add_argument("--version", default="v1.0-trainval", help="tables version (default v1.0-trainval)")
     n.add_argument("--split", default="val", help="val, train, mini_val, mini_train or all (default val)")
     n.add_argument("--scenes", nargs="+", default=None, help="explicit scene names instead of the split")
@@ -34,7 +34,7 @@ def add_arguments(p):
 
     text = "ground-truth queries on a vector map (paper's GT-segmentation protocol)"
     f = sub.add_parser("from-map", help=text, description=text)
-    f.add_argument("map", help="vector map file")
+    f.add_argument("map", type=path, help="vector map file")
     f.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
     f.add_argument("--samples", type=positive_int, required=True, help="number of samples")
@@ -47,13 +47,13 @@ def add_arguments(p):
 
     text = "an Argoverse 2 sensor log (poses, lidar sweeps, map window)"
     a = sub.add_parser("av2", help=text, description=text)
-    a.add_argument("logdir", help="log folder (city_SE3_egovehicle.feather, sensors/lidar/, map/)")
+    a.add_argument("logdir", type=path, help="log folder (city_SE3_egovehicle.feather, sensors/lidar/, map/)")
     a.add_argument("--lidar", choices=("feather", "derived"), default="feather",
                    help="reference the raw feather sweeps or derived/<ts>.npz (default feather)")
     a.add_argument("--history", type=non_negative_int, default=1, help="previous sweeps per sample (default 1)")
 
     for sp in (n, f, a):
-        sp.add_argument("--out", required=True, help="output dataset folder")
+        sp.add_argument("--out", type=path, required=True, help="output dataset folder")
         sp.add_argument("--seed", type=non_negative_int, default=0, help="window/pose seed (default 0)")
         sp.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
         sp.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")

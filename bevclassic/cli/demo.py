@@ -12,18 +12,18 @@ import sys
 import time
 from pathlib import Path
 
-from . import add_verbosity, non_negative_int, positive_int
+from . import add_verbosity, non_negative_int, path, positive_int
 
 
 def add_arguments(p):
-    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.add_argument("--out", type=path, default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--samples", type=positive_int, default=40, help="synthetic samples (default 40)")
     p.add_argument("--level", default="noisy", choices=("clean", "noisy", "hard"),
                    help="perception corruption of the queries (default noisy)")
     p.add_argument("--seed", type=non_negative_int, default=7, help="town and sample seed (default 7)")
     p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
                    help="eval processes (default: 2, or 1 on a one-CPU machine)")
-    p.add_argument("--preset", default=None,
+    p.add_argument("--preset", type=path, default=None,
                    help="preset name (see `bevclassic presets`), a JSON config file or an eval run folder; "
                         "default: fast")
     p.add_argument("--fresh", action="store_true",

@@ -4,13 +4,13 @@ from __future__ import annotations
 import json
 import sys
 
-from . import add_verbosity
+from . import add_verbosity, path
 
 
 def add_arguments(p):
-    p.add_argument("dataset", help="dataset folder (format v1)")
-    p.add_argument("--out", required=True, help="run folder (created; re-running resumes it)")
-    p.add_argument("--preset", default=None,
+    p.add_argument("dataset", type=path, help="dataset folder (format v1)")
+    p.add_argument("--out", type=path, required=True, help="run folder (created; re-running resumes it)")
+    p.add_argument("--preset", type=path, default=None,
                    help="preset name (see `bevclassic presets`), a JSON config file, or a run folder "
                         "(RUN_FOLDER: the config.json of that run, to reproduce it); default: fast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

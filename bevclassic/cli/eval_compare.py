@@ -4,16 +4,17 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from . import path
 
 #: how every table file eval-compare writes starts
 _HEAD = b"Split: "
 
 
 def add_arguments(p):
-    p.add_argument("runs", nargs="+", help="eval run folders (each with metrics.json and config.json)")
+    p.add_argument("runs", type=path, nargs="+", help="eval run folders (each with metrics.json and config.json)")
     p.add_argument("--split", default="overall", choices=("overall", "day", "night", "rain"),
                    help="the split whose numbers the table shows (default overall)")
-    p.add_argument("--out", default=None, help="write the table to this markdown file too")
+    p.add_argument("--out", type=path, default=None, help="write the table to this markdown file too")
     p.add_argument("--names", default=None, help="comma-separated row names (default: folder names)")
 
 

@@ -16,16 +16,18 @@ import sys
 import time
 from pathlib import Path
 
+from . import path
+
 
 def add_arguments(p):
-    p.add_argument("target", metavar="MAP_OR_DATASET",
+    p.add_argument("target", type=path, metavar="MAP_OR_DATASET",
                    help="a dataset folder, or a base-map PNG with its .json sidecar")
     from . import add_allow_outside
 
     add_allow_outside(p)
-    p.add_argument("--out", help="dataset: cache folder (default: the one eval reads, "
+    p.add_argument("--out", type=path, help="dataset: cache folder (default: the one eval reads, "
                                  "<dataset>/.cache/index or $BEVCLASSIC_INDEX_CACHE); map: the .npz file")
-    p.add_argument("--preset", default=None,
+    p.add_argument("--preset", type=path, default=None,
                    help="preset name, a JSON config file or an eval run folder (its config.json) whose "
                         "retriever is indexed")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

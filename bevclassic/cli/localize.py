@@ -4,13 +4,14 @@ from __future__ import annotations
 import sys
 
 from .._io import check_out_dir, check_own_folder
+from . import path
 
 
 def add_arguments(p):
-    p.add_argument("dataset", help="dataset folder (format v1)")
+    p.add_argument("dataset", type=path, help="dataset folder (format v1)")
     p.add_argument("--id", required=True, dest="sample_id", help="sample id (from samples.jsonl)")
-    p.add_argument("--out", required=True, help="bundle folder (composite.png, bundle.json, ...)")
-    p.add_argument("--preset", default=None,
+    p.add_argument("--out", type=path, required=True, help="bundle folder (composite.png, bundle.json, ...)")
+    p.add_argument("--preset", type=path, default=None,
                    help="preset name, a JSON config file or an eval run folder (its config.json); default: fast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (repeatable)")

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from .._io import atomic_write_text, check_out_file, check_own_file
+from . import path
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
 MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
@@ -24,18 +25,18 @@ def add_arguments(p):
     sub = p.add_subparsers(dest="map_command", metavar="ACTION", required=True)
     text = "summarise a vector map (classes, extent, repairs)"
     info = sub.add_parser("info", help=text, description=text)
-    info.add_argument("map", help="vector map file")
+    info.add_argument("map", type=path, help="vector map file")
     info.add_argument("--format", choices=MAP_FORMATS, default=None,
                       help="map format (default: guessed from the file)")
     text = "render a vector map (or a window of it) to a base-map PNG"
     r = sub.add_parser("render", help=text, description=text)
-    r.add_argument("map", help="vector map file")
+    r.add_argument("map", type=path, help="vector map file")
     r.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
     r.add_argument("--window", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), default=None,
                    help="world window in metres (default: the whole map)")
     r.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
-    r.add_argument("--out", required=True, help="output bitmask PNG (sidecar .json written beside it)")
+    r.add_argument("--out", type=path, required=True, help="output bitmask PNG (sidecar .json written beside it)")
     r.add_argument("--no-preview", action="store_true", help="do not write the colour preview")
     r.add_argument("--max-raster-mb", type=float, default=None, metavar="MB",
                    help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")

@@ -4,13 +4,15 @@ from __future__ import annotations
 import json
 import sys
 
+from . import path
+
 
 def add_arguments(p):
     # one of them: `--write DIR --show fast` wrote the mirror and showed nothing, without a word
     what = p.add_mutually_exclusive_group()
     what.add_argument("--json", action="store_true", help="print every preset's full config as JSON")
     what.add_argument("--show", metavar="NAME", help="print one preset's resolved config")
-    what.add_argument("--write", metavar="DIR",
+    what.add_argument("--write", type=path, metavar="DIR",
                       help="write every preset as DIR/<name>.json (the eval/presets mirror); a file there that "
                            "holds something else is kept unless --overwrite")
     p.add_argument("--overwrite", action="store_true", help="with --write: replace such files (an edited preset)")

@@ -5,7 +5,7 @@ import argparse
 import sys
 import time
 
-from . import add_verbosity, positive_int, whole_number
+from . import add_verbosity, path, positive_int, whole_number
 
 
 def _seed(text: str) -> int:
@@ -65,7 +65,7 @@ def _level(text: str):
 
 
 def add_arguments(p):
-    p.add_argument("--out", required=True, help="dataset folder to write")
+    p.add_argument("--out", type=path, required=True, help="dataset folder to write")
     p.add_argument("--seed", type=_seed, default=0, help="town and sample seed, 0 .. 2**64 - 1 (default 0)")
     p.add_argument("--samples", type=positive_int, default=100, help="number of samples (default 100)")
     p.add_argument("--level", type=_level, default="noisy", metavar="LEVEL",

@@ -17,12 +17,13 @@ import sys
 from pathlib import Path
 
 from .._io import check_out_file
+from . import path
 
 
 def add_arguments(p):
-    p.add_argument("datasets", nargs="+", metavar="DATASET", help="training dataset folder(s), format v1")
-    p.add_argument("--out", required=True, metavar="MODEL", help="model file to write (e.g. model.pt)")
-    p.add_argument("--val", metavar="DATASET", help="held-out dataset scored after every epoch")
+    p.add_argument("datasets", type=path, nargs="+", metavar="DATASET", help="training dataset folder(s), format v1")
+    p.add_argument("--out", type=path, required=True, metavar="MODEL", help="model file to write (e.g. model.pt)")
+    p.add_argument("--val", type=path, metavar="DATASET", help="held-out dataset scored after every epoch")
     from . import add_allow_outside
 
     add_allow_outside(p)
@@ -34,7 +35,7 @@ def add_arguments(p):
     p.add_argument("--backbone", choices=("tiny", "pool", "dinov2"), default=None,
                    help="feature backbone: pool (default: fixed multi-scale class fractions, no "
                         "weights), tiny (small CNN), dinov2 (local checkpoint, frozen)")
-    p.add_argument("--backbone-weights", metavar="PATH",
+    p.add_argument("--backbone-weights", type=path, metavar="PATH",
                    help="local DINOv2 ViT/14 checkpoint (for --backbone dinov2; nothing is downloaded)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any training option, e.g. --set sigma_d=30 --set lambda_ce=0.5 --set model.dim=64 "

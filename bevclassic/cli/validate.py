@@ -4,15 +4,18 @@ from __future__ import annotations
 import json
 import sys
 
+from . import path
+
 
 def add_arguments(p):
     p.epilog = ("The format (dataset.json, samples.jsonl, maps, predictions, metrics and bevclassic's "
                 "extensions) is described in docs/dataset-format.md of the bevclassic repository.")
-    p.add_argument("dataset", help="dataset folder (with dataset.json and samples.jsonl)")
+    p.add_argument("dataset", type=path, help="dataset folder (with dataset.json and samples.jsonl)")
     p.add_argument("--shallow", action="store_true", help="do not open rasters and sensor files")
-    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout: valid, errors, warnings and the summary "
+    p.add_argument("--json", action="store_true",
+                   help="print the report as JSON on stdout: valid, errors, warnings and the summary "
                         "(also when the dataset is invalid; the exit code is 1 then)")
-    p.add_argument("--preset", default=None,
+    p.add_argument("--preset", type=path, default=None,
                    help="check the dataset against this localizer config (a preset name, JSON file or eval "
                         "run folder): its stages' options, the query sizes its retriever needs, the sensors its "
                         "segmenter needs (default: fast)")
