@@ -163,3 +163,35 @@ def test_a_path_argument_declared_with_the_cli_path_type_refuses_an_empty_path(m
     out = capsys.readouterr().out
     assert json.loads(out) == {"error": "argument --table: an empty path (an unset variable in a script?)",
                                "exit_code": 2}
+
+
+# --- PCD VIEWPOINT: a non-identity one is refused, naming the file, line and field -------------------------
+def _pcd(path: Path, viewpoint: str, data: str) -> Path:
+    xyz = np.array([[float(i % 10), float(i // 10), 0.5] for i in range(100)], np.float32)
+    head = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
+            f"COUNT 1 1 1\nWIDTH 100\nHEIGHT 1\nVIEWPOINT {viewpoint}\nPOINTS 100\nDATA {data}\n")
+    body = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in xyz.tolist()).encode() if data == "ascii" else xyz.tobytes()
+    path.write_bytes(head.encode() + body)
+    return path
+
+
+@pytest.mark.parametrize("data", ["ascii", "binary"])
+def test_a_pcd_whose_viewpoint_is_not_the_identity_is_refused(tmp_path, data):
+    """probe16: `VIEWPOINT 0 0 1.8 1 0 0 0` gave the same points (and BEV) as the identity: the points of a
+    PCD whose viewpoint is the sensor's pose in their frame were read as if in the sensor's frame."""
+    from bevclassic.errors import InputError
+    from bevclassic.lidar import read_point_cloud
+
+    for viewpoint in ("0 0 1.8 1 0 0 0", "0 0 0 0.7071068 0 0 0.7071068"):
+        path = _pcd(tmp_path / f"v.{data}.pcd", viewpoint, data)
+        with pytest.raises(InputError) as e:
+            read_point_cloud(path)
+        assert e.value.file == str(path) and e.value.line == 9 and e.value.key == "VIEWPOINT"
+        assert str(e.value).startswith(f"{path}:9, key 'VIEWPOINT': {viewpoint} is not the identity "
+                                       f"(0 0 0 1 0 0 0): the points are not in the sensor's frame")
+    with pytest.raises(InputError, match="must be 7 numbers"):
+        read_point_cloud(_pcd(tmp_path / f"b.{data}.pcd", "0 0 0 1 0 0", data))
+    pytest.importorskip("open3d")
+    for viewpoint in ("0 0 0 1 0 0 0", "0 0 0 -1 0 0 0", "0.0 0.0 0.0 1.0 0.0 0.0 0.0"):  # the identity
+        cloud = read_point_cloud(_pcd(tmp_path / f"i.{data}.pcd", viewpoint, data))
+        assert len(cloud) == 100 and np.allclose(cloud.xyz[11], [1.0, 1.0, 0.5])

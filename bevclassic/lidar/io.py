@@ -587,6 +587,7 @@ def _pcd_points(path: Path) -> int:
     twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # "_": PCL's padding
     if twice:  # open3d keeps the last of them: "x y z z" read the intensity column as z
         raise InputError(f"field(s) {twice} named twice in FIELDS {names}", file=path, line=line, key="FIELDS")
+    _check_viewpoint(path, *field("VIEWPOINT", _IDENTITY_VIEWPOINT))
     data_line, data = field("DATA")
     kind = data[0].lower() if data else ""
     record = sum(s * c for s, c in zip(sizes, counts))
@@ -625,6 +626,32 @@ def _pcd_points(path: Path) -> int:
         raise InputError(f"the header declares {n} points ({record} bytes each), the {kind} data holds "
                          f"{got}: truncated or corrupt file", file=path, line=ln, key="POINTS")
     return n
+
+
+#: PCL's default VIEWPOINT (tx ty tz qw qx qy qz): the sensor at the origin of the points' frame, unrotated
+_IDENTITY_VIEWPOINT = ["0", "0", "0", "1", "0", "0", "0"]
+
+
+def _check_viewpoint(path: Path, line: int, vals: list[str]) -> None:
+    """Refuse a .pcd VIEWPOINT other than the identity. In PCL's format it is the sensor's pose in the points'
+    frame, so the points are then not in the sensor's frame (where T_ego_lidar takes them from); writers also
+    put the sensor's mounting there with the points already in the vehicle's frame. Neither reading can be told
+    from the file, and open3d ignores the field: such a file was read as if in the sensor's frame, silently."""
+    try:
+        v = np.array([float(x) for x in vals], float)
+    except ValueError:
+        v = np.array([])
+    if v.shape != (7,) or not np.isfinite(v).all():
+        raise InputError(f"must be 7 numbers (tx ty tz qw qx qy qz), got {' '.join(vals)!r:.80}", file=path,
+                         line=line, key="VIEWPOINT")
+    q = v[3:] / (np.linalg.norm(v[3:]) or 1.0)
+    if np.abs(v[:3]).max() <= 1e-9 and abs(abs(q[0]) - 1.0) <= 1e-9:
+        return
+    raise InputError(f"{' '.join(vals)} is not the identity (0 0 0 1 0 0 0): the points are not in the sensor's "
+                     f"frame, where bevclassic reads them (T_ego_lidar moves them from there), and whether the "
+                     f"viewpoint is the sensor's pose in their frame (PCL's meaning) or its mounting cannot be told "
+                     f"from the file. Write the points in the sensor's frame with VIEWPOINT 0 0 0 1 0 0 0 (a "
+                     f"mounting goes into T_ego_lidar)", file=path, line=line, key="VIEWPOINT")
 
 
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
