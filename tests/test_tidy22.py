@@ -195,3 +195,28 @@ def test_a_pcd_whose_viewpoint_is_not_the_identity_is_refused(tmp_path, data):
     for viewpoint in ("0 0 0 1 0 0 0", "0 0 0 -1 0 0 0", "0.0 0.0 0.0 1.0 0.0 0.0 0.0"):  # the identity
         cloud = read_point_cloud(_pcd(tmp_path / f"i.{data}.pcd", viewpoint, data))
         assert len(cloud) == 100 and np.allclose(cloud.xyz[11], [1.0, 1.0, 0.5])
+
+
+# --- the JSON map readers: the file-size limit said with the file's size, the limit and what raises it ---------
+@pytest.mark.parametrize("reader", ["geojson", "nuscenes", "av2"])
+def test_a_json_map_over_the_file_limit_is_refused_before_it_is_read_naming_size_limit_and_remedy(
+        tmp_path, monkeypatch, reader):
+    """tidy21 / probe19: the JSON map readers parse whole files (vector/_file_limit.py says why they are not
+    streamed). The limit's message said "a map file of 0 MiB, over the 0.1 MiB limit" of a 0.29 MiB file."""
+    from bevclassic.errors import InputError
+    from bevclassic.vector.av2 import read_av2_map
+    from bevclassic.vector.geojson import read_geojson
+    from bevclassic.vector.nuscenes import read_nuscenes_map
+
+    read = {"geojson": read_geojson, "nuscenes": read_nuscenes_map, "av2": read_av2_map}[reader]
+    path = tmp_path / "map.json"
+    path.write_text("{" + " " * 300_000)  # no JSON at all: refused from its size, before it is parsed
+    monkeypatch.setenv("BEVCLASSIC_MAX_MAP_FILE_MB", "0.1")
+    with pytest.raises(InputError) as e:
+        read(path)
+    assert str(e.value) == (f"{path}: a map file of 0.286 MiB, over the 0.1 MiB limit for a map file parsed whole "
+                            f"(~10x its size in memory); raise it with the environment variable "
+                            f"BEVCLASSIC_MAX_MAP_FILE_MB=MiB (at least 0.287 for this file)")
+    monkeypatch.setenv("BEVCLASSIC_MAX_MAP_FILE_MB", "0.287")
+    with pytest.raises(InputError, match="not valid JSON|JSON"):  # now parsed, and its own error said
+        read(path)

@@ -6,9 +6,16 @@ its nodes, ways and relations are kept as records, about six times its size (a 3
 lanelets of two 500-node bounds, peaked at 254 MB, 34 MB of it the interpreter's; 680 MB in the old
 reader, which built the whole ElementTree). A file of gigabytes would exhaust the machine before any
 error could be said. OpenStreetMap files are streamed by libosmium and not limited here.
+
+The JSON maps are not streamed: each reader needs every node or feature of the file at once (a
+polygon names nodes anywhere in the nuScenes file; a map model holds every feature), so a streaming
+parser (ijson, a new dependency) would lower the peak by the parsed dict alone, not by the coordinates
+kept, and its pure-Python fallback is several times slower than ``json``. The limit is therefore
+checked from the file's size before a byte is read.
 """
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -30,14 +37,17 @@ _LIMIT = Limit(MAX_MAP_FILE_ENV, DEFAULT_MAX_MAP_FILE_MB,
                lambda v, where: positive_finite(v, what="the map-file size limit (MiB)", key=where))
 
 
-def check_map_file_size(path: str | Path) -> None:
-    """Refuse, naming the file, a map file larger than the limit, before it is read."""
+def check_map_file_size(path: str | Path, *, kept: str = "parsed whole (~10x its size in memory)") -> None:
+    """Refuse, naming the file, its size, the limit and how to raise it, a map file larger than the limit,
+    before it is read. ``kept``: how the reader holds the file (what the limit is for)."""
     try:
         size = os.path.getsize(path)
     except OSError:  # missing or unreadable: the reader names it
         return
     limit = _LIMIT.get()
     if size > limit * 2**20:
-        raise InputError(f"a map file of {size / 2**20:.0f} MiB, over the {limit:g} MiB limit for a file parsed "
-                         f"whole (~10x its size in memory); raise it with the environment variable "
-                         f"{MAX_MAP_FILE_ENV}=MiB", file=path)
+        # "a map file of 0 MiB, over the 0.1 MiB limit": sizes of under a few MiB were rounded to nothing
+        mib = size / 2**20
+        raise InputError(f"a map file of {mib:.3g} MiB, over the {limit:g} MiB limit for a map file {kept}; "
+                         f"raise it with the environment variable {MAX_MAP_FILE_ENV}=MiB (at least "
+                         f"{math.ceil(mib * 1000) / 1000:g} for this file)", file=path)

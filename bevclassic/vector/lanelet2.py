@@ -63,7 +63,7 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         raise InputError("map file not found", file=path)
     from ._file_limit import check_map_file_size
 
-    check_map_file_size(path)
+    check_map_file_size(path, kept="whose nodes, ways and relations are all kept (~6x its size in memory)")
     nodes, ways, relations, deleted = _read_elements(path)
     ids, lats, lons = nodes
     if not ids:
