@@ -220,3 +220,31 @@ def test_a_json_map_over_the_file_limit_is_refused_before_it_is_read_naming_size
     monkeypatch.setenv("BEVCLASSIC_MAX_MAP_FILE_MB", "0.287")
     with pytest.raises(InputError, match="not valid JSON|JSON"):  # now parsed, and its own error said
         read(path)
+
+
+# --- OSM: a coordinate libosmium overflows to 0.0 (lat='1e999') --------------------------------------------
+def _osm(path: Path, lat: str) -> Path:
+    path.write_text("<?xml version='1.0' encoding='UTF-8'?>\n<osm version='0.6'>\n"
+                    "  <node id='1' lat='60.1700' lon='24.9400'/>\n"
+                    f"  <node id='2' lat='{lat}' lon='24.9410'/>\n"
+                    "  <way id='10'>\n    <nd ref='1'/>\n    <nd ref='2'/>\n"
+                    "    <tag k='highway' v='residential'/>\n  </way>\n</osm>\n")
+    return path
+
+
+def test_an_osm_coordinate_with_an_exponent_out_of_range_is_refused_naming_its_line(tmp_path):
+    """probe19: libosmium read lat='1e999' as 0.0, a valid location: the node moved to the equator and the map
+    spanned 6,672 km without a word."""
+    pytest.importorskip("osmium")
+    from bevclassic.errors import InputError
+    from bevclassic.vector.osm import read_osm
+
+    for lat in ("1e999", "-1E999", "6e2"):
+        path = _osm(tmp_path / "m.osm", lat)
+        with pytest.raises(InputError) as e:
+            read_osm(path)
+        assert str(e.value) == (f"{path}:4, key 'node 2.lat': node latitude out of range, got '{lat}' (libosmium "
+                                f"reads it as 0.0, a valid location)")
+    vmap = read_osm(_osm(tmp_path / "ok.osm", "6.01701e1"))  # an exponent in range: read as written
+    x0, y0, x1, y1 = vmap.bounds
+    assert max(x1 - x0, y1 - y0) < 200

@@ -75,6 +75,7 @@ holds only the coordinates of the ways and areas that are drawn, as numpy arrays
 """
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -120,10 +121,17 @@ _DELETE_TAG = re.compile(rb"<(node|way|relation)\s[^>]*?\baction\s*=\s*[\"']dele
 _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
 
 
+#: a node coordinate written with an exponent (lat='1e999'), which libosmium parses itself: one that overflows
+#: it reads as 0.0, a valid location (the node moved to the equator or the prime meridian, without a word)
+_EXPONENT_COORD = re.compile(rb"\b(lat|lon)\s*=\s*[\"']([-+.\d]*[eE][-+]?\d*)[\"']")
+
+
 def _editor_deleted(path: Path) -> dict[str, set[int]]:
     """Ids of the elements an editor marked deleted in a plain ``.osm`` XML (JOSM saves a deletion not
     yet uploaded as ``action='delete'``, the element still in the file with its nodes and tags; libosmium
-    does not read that attribute). Streams the file; compressed and ``.pbf`` files hold no such marks."""
+    does not read that attribute). Streams the file; compressed and ``.pbf`` files hold no such marks.
+    The same pass refuses a coordinate written with an exponent that is out of range (:data:`_EXPONENT_COORD`),
+    naming its line (a ``.pbf`` stores whole numbers; compressed XML is not scanned: a second decompression)."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
     if not path.name.lower().endswith(".osm"):
         return out
@@ -134,7 +142,39 @@ def _editor_deleted(path: Path) -> dict[str, set[int]]:
             i = _ID_ATTR.search(m.group(0))
             if i:
                 out[m.group(1).decode()].add(int(i.group(1)))
+        for m in (_EXPONENT_COORD.finditer(text) if _digit_then_e(text) else ()):
+            _check_exponent(path, m.group(1).decode(), m.group(2).decode())
     return out
+
+
+def _digit_then_e(text: bytes) -> bool:
+    """Whether ``text`` holds a digit followed by ``e`` or ``E`` (a number with an exponent): the regex alone
+    took 0.9 s per 100 MB of nodes beside libosmium's 4 s, this test 0.1 s."""
+    a = np.frombuffer(text, np.uint8)
+    return bool((((a[:-1] - 48) < 10) & ((a[1:] | 32) == ord("e"))).any())
+
+
+def _check_exponent(path: Path, field: str, text: str) -> None:
+    try:
+        v = float(text)
+    except ValueError:  # '1e': libosmium's own "wrong format for coordinate" names it
+        return
+    if math.isfinite(v) and abs(v) <= (90 if field == "lat" else 180):
+        return
+    pat = re.compile(rf"\b{field}\s*=\s*[\"']{re.escape(text)}[\"']")
+    line, eid = None, None
+    with open(path, encoding="utf-8", errors="replace") as f:  # the error path only
+        for number, row in enumerate(f, 1):
+            hit = pat.search(row)
+            if hit:
+                line = number
+                tag = _ELEMENT_OPEN.search(row[:hit.start()])
+                found = _ID_VALUE.search(row[tag.start():]) if tag else None
+                eid = found.group(1) if found else None
+                break
+    name = "latitude" if field == "lat" else "longitude"
+    raise InputError(f"node {name} out of range, got {text!r} (libosmium reads it as 0.0, a valid location)",
+                     file=path, line=line, key=f"node {eid}.{field}" if eid else field)
 
 
 def _note(notes: dict[str, int], what: str, n: int = 1) -> None:
