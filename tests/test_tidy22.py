@@ -248,3 +248,38 @@ def test_an_osm_coordinate_with_an_exponent_out_of_range_is_refused_naming_its_l
     vmap = read_osm(_osm(tmp_path / "ok.osm", "6.01701e1"))  # an exponent in range: read as written
     x0, y0, x1, y1 = vmap.bounds
     assert max(x1 - x0, y1 - y0) < 200
+
+
+# --- --json: a Ctrl-C after the command printed its object adds no second one ---------------------------------
+class _InterruptedAsWritten:
+    """stdout whose writer receives a Ctrl-C (SIGINT) as the command's JSON object is written to it."""
+
+    def __init__(self):
+        self.text, self.sent = "", False
+
+    def write(self, s):
+        import os
+        import signal
+
+        self.text += s
+        if not self.sent and s.strip():
+            self.sent = True
+            os.kill(os.getpid(), signal.SIGINT)
+        return len(s)
+
+    def flush(self):
+        pass
+
+
+@pytest.mark.parametrize("argv", [["presets", "--json"], ["plugins", "--json"]])
+def test_a_ctrl_c_landing_as_the_json_result_is_written_adds_no_second_object(monkeypatch, argv):
+    """tidy19: a Ctrl-C after a command printed its own JSON result, before main returned, printed the
+    {"error": "interrupted"} object after it: stdout held two objects, no JSON reader could take it."""
+    import sys
+
+    from bevclassic.cli import main
+
+    out = _InterruptedAsWritten()
+    monkeypatch.setattr(sys, "stdout", out)
+    assert main(argv) == 130  # the exit still says it was interrupted
+    assert out.sent and isinstance(json.loads(out.text), dict)  # one object, whole

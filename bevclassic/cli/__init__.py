@@ -190,14 +190,35 @@ def _with_flag_hint(e: BevError, args) -> str:
     return msg.replace(RAISE_LIMIT_HINT, f"{RAISE_LIMIT_HINT} or --max-raster-mb MiB")
 
 
+#: whether the running command printed its own ``--json`` result (:func:`print_json`): an exit after it then
+#: prints no error object (set and read by :func:`main`'s one call)
+_result_printed = False
+
+
+def print_json(obj, **dumps) -> None:
+    """Print a command's ``--json`` result: one object on stdout, flushed, with SIGINT and SIGTERM held until it
+    is out and recorded. A Ctrl-C landing after a command printed its object, before :func:`main` returned,
+    added the ``{"error": "interrupted"}`` object: stdout held two (tidy19)."""
+    global _result_printed
+    import json
+
+    text = json.dumps(obj, **dumps)
+    mask = getattr(signal, "pthread_sigmask", None)  # not on Windows: there the window stays
+    held = mask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM}) if mask else None
+    try:
+        print(text, flush=True)
+        _result_printed = True
+    finally:
+        if held is not None:
+            mask(signal.SIG_SETMASK, held)  # a signal that came meanwhile is handled here, the object out
+
+
 def failed(args, message: str, code: int) -> int:
     """Say a command's failure on stderr and, for ``--json``, as the one JSON object on stdout
     (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way)."""
     print(f"bevclassic {args.command}: error: {message}", file=sys.stderr)
     if getattr(args, "json", False) and args.command == "validate":  # its report's own shape: one object either way
-        import json
-
-        print(json.dumps({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2))
+        print_json({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2)
     elif getattr(args, "json", False):
         _json_error(message, code)
     return code
@@ -205,8 +226,12 @@ def failed(args, message: str, code: int) -> int:
 
 def _json_error(message: str, code: int) -> None:
     """The ``--json`` object of an exit that is not the command's own result, after whatever the
-    command already wrote to stdout (flushed first: nothing written is lost or reordered)."""
+    command already wrote to stdout (flushed first: nothing written is lost or reordered); none after the
+    command's own object (:func:`print_json`), which stdout already holds."""
     import json
+
+    if _result_printed:
+        return
 
     try:
         sys.stdout.flush()
@@ -216,6 +241,8 @@ def _json_error(message: str, code: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global _result_printed
+    _result_printed = False
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     try:

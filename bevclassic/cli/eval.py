@@ -1,10 +1,9 @@
 """``bevclassic eval DATASET --out DIR``: localize every sample, score it, write the report."""
 from __future__ import annotations
 
-import json
 import sys
 
-from . import add_verbosity, path
+from . import add_verbosity, path, print_json
 
 
 def add_arguments(p):
@@ -127,15 +126,15 @@ def run(args) -> int:
             f"retried; run folder {result.out}")
     rows = run_summary(result.metrics)
     if args.json:
-        print(json.dumps({"preset": label, "run_folder": str(result.out), "new": result.new,
-                          "resumed": result.skipped, "retried": result.retried,
-                          "segmenters": result.segmenters, "report": str(result.out / "report.md"),
-                          "results": dict(rows),
-                          # the remarks stderr shows (every sample an error, lines taken from the folder ...): a
-                          # script reading stdout alone saw a run of 0 % and no word why
-                          "notes": notes_before + list(result.notes),
-                          # the numbers themselves (results holds them as the table prints them)
-                          "metrics": result.metrics}, indent=2))
+        print_json({"preset": label, "run_folder": str(result.out), "new": result.new,
+                    "resumed": result.skipped, "retried": result.retried,
+                    "segmenters": result.segmenters, "report": str(result.out / "report.md"),
+                    "results": dict(rows),
+                    # the remarks stderr shows (every sample an error, lines taken from the folder ...): a
+                    # script reading stdout alone saw a run of 0 % and no word why
+                    "notes": notes_before + list(result.notes),
+                    # the numbers themselves (results holds them as the table prints them)
+                    "metrics": result.metrics}, indent=2)
         say(head)
         say(seg)
         return _status(result)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+from . import print_json
+
 
 def add_arguments(p):
     p.add_argument("--json", action="store_true", help="machine-readable output")
@@ -16,7 +18,7 @@ def run(args) -> int:
         rows.extend(registry.describe(kind))
     errors = registry.plugin_errors()
     if args.json:
-        print(json.dumps({"stages": rows, "plugin_errors": errors}, indent=2))
+        print_json({"stages": rows, "plugin_errors": errors}, indent=2)
         return 0
     for kind in registry.KINDS:
         print(f"{kind}s:")

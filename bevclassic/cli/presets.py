@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import sys
 
-from . import path
+from . import path, print_json
 
 
 def add_arguments(p):
@@ -39,7 +39,7 @@ def run(args) -> int:
         print(json.dumps(cfg, indent=2))
         return 0
     if args.json:
-        print(json.dumps(PRESETS, indent=2))
+        print_json(PRESETS, indent=2)
         return 0
     for name, cfg in PRESETS.items():
         mark = " (default)" if name == DEFAULT_PRESET else ""

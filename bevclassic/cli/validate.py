@@ -1,10 +1,9 @@
 """``bevclassic validate DATASET``: check a dataset against format v1."""
 from __future__ import annotations
 
-import json
 import sys
 
-from . import path
+from . import path, print_json
 
 
 def add_arguments(p):
@@ -68,7 +67,7 @@ def run(args) -> int:
     if args.json:  # one machine-readable report, valid or not (every error: the list is in memory anyway)
         report = {"valid": not errors, "errors": errors, "warnings": summary.get("warnings", [])}
         report.update((k, v) for k, v in summary.items() if k not in report)
-        print(json.dumps(report, indent=2))
+        print_json(report, indent=2)
     warnings = summary.get("warnings", [])
     shown, more = _capped(warnings, args.max_errors)
     for w in shown:
