@@ -203,14 +203,26 @@ def print_json(obj, **dumps) -> None:
     import json
 
     text = json.dumps(obj, **dumps)
-    mask = getattr(signal, "pthread_sigmask", None)  # not on Windows: there the window stays
-    held = mask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM}) if mask else None
+    pending: list[int] = []
+    # Python's handlers, not the thread's signal mask: another thread (tqdm's monitor, torch's) takes a signal
+    # the main thread blocks, and its Python handler then runs in the main thread all the same
+    try:
+        before = {s: signal.signal(s, lambda signum, frame: pending.append(signum))
+                  for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread (an embedding application): signals are left alone
+        before = {}
     try:
         print(text, flush=True)
         _result_printed = True
     finally:
-        if held is not None:
-            mask(signal.SIG_SETMASK, held)  # a signal that came meanwhile is handled here, the object out
+        for s, handler in before.items():
+            signal.signal(s, handler)
+        if pending:  # handled now, as it would have been: the object is out
+            handler = before.get(pending[0])
+            if callable(handler):
+                handler(pending[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(pending[0])
 
 
 def failed(args, message: str, code: int) -> int:
