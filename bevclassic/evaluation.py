@@ -854,6 +854,10 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             used[n] = used.get(n, 0) + 1
     metrics["frames_used"] = {str(k): used[k] for k in sorted(used)}
     metrics["timing"] = _timing(preds, ids)
+    # each split's own mean over its scored samples (eval-compare --split showed the run's overall CPU beside a
+    # split's numbers, even of a split of 0 samples)
+    metrics["timing"]["split_mean_cpu_ms"] = {
+        name: _timing(preds, [s.id for s in M._split(per_sample, name)]).get("mean_cpu_ms") for name in M.SPLITS}
     if metrics["splits"]["overall"].get("integrity"):
         from .integrity import uncalibrated_reason
         from .localizer import LocalizerConfig

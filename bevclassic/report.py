@@ -309,6 +309,12 @@ def _check_metrics(m: dict, path: Path) -> None:
     timing = m.get("timing")
     if timing is not None:
         number(timing.get("mean_cpu_ms") if isinstance(timing, dict) else timing, "timing.mean_cpu_ms")
+        by_split = timing.get("split_mean_cpu_ms")
+        if by_split is not None and not isinstance(by_split, dict):
+            raise InputError(f"must map splits to numbers, got {by_split!r:.40}", file=path,
+                             key="timing.split_mean_cpu_ms")
+        for k, v in (by_split or {}).items():
+            number(v, f"timing.split_mean_cpu_ms.{k}")
     frames = m.get("frames_used")
     if frames is not None and (not isinstance(frames, dict) or not all(str(k).isdigit() for k in frames)):
         raise InputError("must map frame counts (\"1\", \"2\", ...) to sample counts", file=path, key="frames_used")
@@ -359,6 +365,20 @@ def _covered(m: dict) -> int | None:
     return n + u if ok else None
 
 
+def split_cpu_ms(m: dict, split: str) -> float | None:
+    """A run's mean CPU ms per query over ``split``'s samples; a run folder of a version that timed the whole run
+    only gives its overall mean for every split (:func:`overall_cpu_only` names such runs)."""
+    timing = m.get("timing") or {}
+    by_split = timing.get("split_mean_cpu_ms")
+    return by_split.get(split) if isinstance(by_split, dict) and split in by_split else timing.get("mean_cpu_ms")
+
+
+def overall_cpu_only(m: dict, split: str) -> bool:
+    """Whether :func:`split_cpu_ms` of ``split`` is the run's overall mean, not the split's own."""
+    by_split = (m.get("timing") or {}).get("split_mean_cpu_ms")
+    return split != "overall" and not (isinstance(by_split, dict) and split in by_split)
+
+
 def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overall") -> str:
     """One markdown table over several runs: (name, metrics, config record) each.
 
@@ -375,7 +395,7 @@ def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overa
         s = m["splits"][split]
         loc = rec.get("localizer", {})
         r, sr, h = s["recall_m"], s["scaled_recall_m"], s["heading_recall_deg"]
-        cpu = (m.get("timing") or {}).get("mean_cpu_ms")
+        cpu = split_cpu_ms(m, split)
         frames = loc.get("frames", "-")
         most = max((int(k) for k in (m.get("frames_used") or {})), default=None)
         if isinstance(frames, int) and most is not None and most < frames:

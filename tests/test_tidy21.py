@@ -288,7 +288,11 @@ def test_eval_compare_of_a_split_marks_the_cpu_column_as_the_runs(tmp_path, caps
     assert main(["eval", str(tmp_path / "d"), "--out", str(run), "-q", "--no-plots", *PLANTED_SET]) == 0
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["splits"]["night"]["n"] < 3 and metrics["timing"]["mean_cpu_ms"] is not None
-    mark = "CPU ms/query is each run's overall mean, not the night split's (metrics.json times the whole run only)"
+    # since tidy22 each split is timed (tests/test_tidy22.py); a folder of a version before is marked
+    del metrics["timing"]["split_mean_cpu_ms"]
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    mark = ("CPU ms/query of r is the run's overall mean, not the night split's (its metrics.json times the whole "
+            "run only; eval it again to time each split)")
     capsys.readouterr()
     assert main(["eval-compare", str(run), "--split", "night", "--out", str(tmp_path / "t.md")]) == 0
     assert f"note: {mark}" in capsys.readouterr().err

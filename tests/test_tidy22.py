@@ -283,3 +283,28 @@ def test_a_ctrl_c_landing_as_the_json_result_is_written_adds_no_second_object(mo
     monkeypatch.setattr(sys, "stdout", out)
     assert main(argv) == 130  # the exit still says it was interrupted
     assert out.sent and isinstance(json.loads(out.text), dict)  # one object, whole
+
+
+# --- eval-compare --split: each split's own CPU ms/query --------------------------------------------------------
+def test_eval_compare_of_a_split_shows_the_splits_own_cpu_per_query(small_dataset, tmp_path, capsys):
+    """tidy21 / probe20: metrics.json timed the whole run only, so `eval-compare --split night` could only mark
+    the column as the run's overall mean. finish_run now times each split over its scored samples."""
+    import bevclassic as bc
+    from bevclassic.cli import main
+    from bevclassic.dataset import read_predictions
+
+    run = bc.evaluate(small_dataset, tmp_path / "r", plots=False)
+    night = {json.loads(t)["id"] for t in (small_dataset / "samples.jsonl").read_text().splitlines()
+             if json.loads(t).get("context", {}).get("night")}
+    assert 0 < len(night) < 3
+    preds = read_predictions(tmp_path / "r" / "predictions.jsonl")
+    want = {"night": 1000 * np.mean([preds[i].extra["cpu_s"] for i in night]),
+            "day": 1000 * np.mean([p.extra["cpu_s"] for i, p in preds.items() if i not in night])}
+    by_split = run.metrics["timing"]["split_mean_cpu_ms"]
+    assert by_split["night"] == pytest.approx(want["night"]) and by_split["day"] == pytest.approx(want["day"])
+    assert by_split["overall"] == pytest.approx(run.metrics["timing"]["mean_cpu_ms"])
+    for split in ("night", "day"):
+        capsys.readouterr()
+        assert main(["eval-compare", str(tmp_path / "r"), "--split", split]) == 0
+        out, err = capsys.readouterr()
+        assert out.splitlines()[2].split(" | ")[16] == f"{want[split]:.0f}" and "CPU ms/query" not in err

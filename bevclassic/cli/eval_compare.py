@@ -19,7 +19,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..report import compare_notes, compare_table, load_run
+    from ..report import compare_notes, compare_table, load_run, overall_cpu_only
 
     if args.out:  # before any work; only a table of ours is replaced (it overwrote any file:
         # a run's predictions.jsonl, a dataset's samples.jsonl)
@@ -63,11 +63,12 @@ def run(args) -> int:
         rows.append((name, metrics, record))
     table = compare_table(rows, split=args.split)
     notes = compare_notes(rows)
-    # metrics.json times the whole run only: beside a split's numbers (even of 0 samples), the CPU column was read
-    # as the split's own
-    if args.split != "overall":
-        notes.append(f"CPU ms/query is each run's overall mean, not the {args.split} split's (metrics.json times "
-                     f"the whole run only)")
+    # a run folder of a version that timed the whole run only: beside a split's numbers (even of 0 samples), its
+    # CPU column was read as the split's own
+    whole = [name for name, m, _ in rows if overall_cpu_only(m, args.split)]
+    if whole:
+        notes.append(f"CPU ms/query of {', '.join(whole)} is the run's overall mean, not the {args.split} split's "
+                     f"(its metrics.json times the whole run only; eval it again to time each split)")
     for text in notes:
         print(f"bevclassic eval-compare: note: {text}", file=sys.stderr)
     if args.out:
