@@ -20,7 +20,8 @@ import numpy as np
 from ..config import option
 from ..geometry import MapFrame, grid_steps
 
-__all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "fit_surface", "cell_percentile"]
+__all__ = ["GroundConfig", "GroundModel", "fit_plane_ransac", "estimate_ground", "smoothed", "fit_surface",
+           "cell_percentile"]
 
 
 @dataclass
