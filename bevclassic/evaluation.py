@@ -371,6 +371,12 @@ def _drop_lines(path: Path, ids: set[str]) -> None:
     atomic_write_bytes(path, b"".join(kept))
 
 
+def reads_own_classes(retriever) -> bool:
+    """Whether ``retriever`` reads classes of its own (a learned model's, by name: it says what it lacks through
+    its ``classes_problem``) rather than picking layers by :data:`bevclassic.raster.CLASSES`."""
+    return getattr(retriever, "classes_problem", None) is not None
+
+
 def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                outcome: str = "nothing was localized", retriever=None) -> dict[str, int]:
     """Stop before any work when the segmenter cannot run on the samples (a dataset without
@@ -514,8 +520,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     # a retriever that reads classes of its own (a learned model's, whatever they are called) says what it lacks
     # through its classes_problem (_preflight); the others pick layers by raster.CLASSES. Told by the stage, not
     # by the preset's name: a user's preset of the learned retriever was given the note of the others
-    reads_own = getattr(retriever, "classes_problem", None) is not None
-    unread = None if reads_own else unread_classes_problem(ds.classes)
+    unread = None if reads_own_classes(retriever) else unread_classes_problem(ds.classes)
     if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
         tell(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     uses = samples_per_map(ds.samples)

@@ -308,3 +308,19 @@ def test_eval_compare_of_a_split_shows_the_splits_own_cpu_per_query(small_datase
         assert main(["eval-compare", str(tmp_path / "r"), "--split", split]) == 0
         out, err = capsys.readouterr()
         assert out.splitlines()[2].split(" | ")[16] == f"{want[split]:.0f}" and "CPU ms/query" not in err
+
+
+def test_validate_gives_the_unread_classes_warning_by_the_same_stage_rule_as_eval(small_dataset, tmp_path, capsys):
+    """validate --preset learned warned a dataset of a model's own class names to rename them (the warning of the
+    retrievers that pick layers by bevclassic's names), which the model reads as they are."""
+    pytest.importorskip("torch")
+    from bevclassic.cli import main
+
+    names = {"drivable_area": "road", "ped_crossing": "xing", "walkway": "sidewalk", "stop_line": "stop",
+             "carpark_area": "parking", "divider": "lane"}
+    other = _with_classes(small_dataset, tmp_path / "other", names)
+    model = _model(tmp_path / "m.pt", names.values())
+    assert main(["validate", str(other), "--preset", "learned", "--set", f"retriever.options.model={model}"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert main(["validate", str(other)]) == 0  # the default preset's pyramid retriever reads none of them
+    assert "rename them in dataset.json" in capsys.readouterr().err

@@ -57,13 +57,19 @@ def run(args) -> int:
                                            query_resolutions_m=resolutions)
     if ds is not None:  # eval's own check: `validate --preset lidar` said valid where eval refused every sample
         from ..errors import DatasetError
-        from ..evaluation import _preflight
+        from ..evaluation import _preflight, reads_own_classes
 
         try:
             _preflight(ds, ds.samples, config, outcome="eval with this config would localize nothing",
                        retriever=localizer.retriever)
         except DatasetError as e:
             errors.append(str(e))
+        if reads_own_classes(localizer.retriever):  # eval gives the unread-classes note by the same rule
+            from ..dataset import unread_classes_problem
+
+            unread = unread_classes_problem(ds.classes)
+            told = str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")) if unread else None
+            summary["warnings"] = [w for w in summary.get("warnings", []) if w != told]
     if args.json:  # one machine-readable report, valid or not (every error: the list is in memory anyway)
         report = {"valid": not errors, "errors": errors, "warnings": summary.get("warnings", [])}
         report.update((k, v) for k, v in summary.items() if k not in report)
