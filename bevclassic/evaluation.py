@@ -627,10 +627,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
     if errors:
         first = errors[0]
-        line = f" (predictions.jsonl:{first.source[1]})" if first.source else ""
+        where = f"predictions.jsonl:{first.source[1]}" if first.source else "predictions.jsonl"
+        reason = " ".join(str(first.extra.get("reason", ""))[len(ERROR_PREFIX):].split())
+        if len(reason) > 300:  # cut mid-word, it read as the whole reason ("... the model does not r")
+            reason = f"{reason[:300]}... (cut: the whole reason is in {where})"
         tell(f"{len(errors)} of {len(samples)} sample(s) ended in an error, not a decline: they score as misses "
-             f"and are re-tried when this command runs again; first: {first.id}{line}: "
-             f"{' '.join(str(first.extra.get('reason', ''))[len(ERROR_PREFIX):].split())[:300]}")
+             f"and are re-tried when this command runs again; first: {first.id} ({where}): {reason}")
     want = cfg.get("frames", 1)
     fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < want}
     if fewer:

@@ -324,3 +324,26 @@ def test_validate_gives_the_unread_classes_warning_by_the_same_stage_rule_as_eva
     assert "warning" not in capsys.readouterr().err
     assert main(["validate", str(other)]) == 0  # the default preset's pyramid retriever reads none of them
     assert "rename them in dataset.json" in capsys.readouterr().err
+
+
+# --- eval's note of error rows: a reason cut short says so and where the whole one is ---------------------------
+def test_evals_note_of_error_rows_says_where_a_long_reason_is_whole(small_dataset, tmp_path, monkeypatch):
+    """tidy21: the note cut the first error's reason at 300 characters mid-word ("... the model does not r"),
+    read as the whole reason."""
+    import bevclassic as bc
+    from bevclassic.localizer import Localizer
+
+    long = "a reason of many words " * 20 + "THE END"
+
+    def fails(self, ds, sample, **kwargs):
+        raise ValueError(long)
+
+    monkeypatch.setattr(Localizer, "localize_sample", fails)
+    run = bc.evaluate(small_dataset, tmp_path / "r", plots=False)
+    note = next(n for n in run.notes if "ended in an error" in n)
+    import re
+
+    line = int(re.search(r"\(predictions\.jsonl:(\d+)\): ValueError: a reason", note).group(1))
+    assert note.endswith(f"many words a reason of ... (cut: the whole reason is in predictions.jsonl:{line})")
+    rows = (tmp_path / "r" / "predictions.jsonl").read_text().splitlines()
+    assert "THE END" in json.loads(rows[line - 1])["reason"]
