@@ -476,6 +476,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         raise ConfigError(f"label must be a name on one line (no control characters), got {label!r:.60}")
     if not isinstance(plots, bool):  # plots="no" drew them
         raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
+    for name, hook in (("on_result", on_result), ("on_start", on_start), ("on_note", on_note)):
+        if hook is not None and not callable(hook):  # on_result=5 raised TypeError after the first sample
+            raise ConfigError(f"{name} must be a function (or None), got {hook!r:.40}")
     if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
         raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
                           f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")

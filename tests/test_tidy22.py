@@ -347,3 +347,16 @@ def test_evals_note_of_error_rows_says_where_a_long_reason_is_whole(small_datase
     assert note.endswith(f"many words a reason of ... (cut: the whole reason is in predictions.jsonl:{line})")
     rows = (tmp_path / "r" / "predictions.jsonl").read_text().splitlines()
     assert "THE END" in json.loads(rows[line - 1])["reason"]
+
+
+# --- bc.evaluate's hooks: a value that is no function is refused before any work -------------------------------
+@pytest.mark.parametrize("hook", ["on_result", "on_start", "on_note"])
+def test_evaluate_refuses_a_hook_that_is_no_function_before_any_work(small_dataset, tmp_path, hook):
+    """probe16: bc.evaluate(..., on_result=5) raised "TypeError: 'int' object is not callable" after the first
+    sample was written (on_note=5 only when there was something to say)."""
+    import bevclassic as bc
+    from bevclassic.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=rf"^{hook} must be a function \(or None\), got 5$"):
+        bc.evaluate(small_dataset, tmp_path / "r", plots=False, **{hook: 5})
+    assert not (tmp_path / "r").exists()
