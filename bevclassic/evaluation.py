@@ -248,7 +248,10 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
     except Exception as exc:  # noqa: BLE001 - one bad sample must become ok:false, not end the run
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
-        return _failed_prediction(sample_id, f"{ERROR_PREFIX}{type(exc).__name__}: {exc}{where}",
+        name = type(exc).__name__
+        if name == "error":  # OpenCV's class: the reason read "error: error: OpenCV(...) ..."
+            name = f"{type(exc).__module__}.{name}"
+        return _failed_prediction(sample_id, f"{ERROR_PREFIX}{name}: {exc}{where}",
                                   time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0,
                                   calibrated=calibrated)
 

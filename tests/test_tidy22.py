@@ -360,3 +360,15 @@ def test_evaluate_refuses_a_hook_that_is_no_function_before_any_work(small_datas
     with pytest.raises(ConfigError, match=rf"^{hook} must be a function \(or None\), got 5$"):
         bc.evaluate(small_dataset, tmp_path / "r", plots=False, **{hook: 5})
     assert not (tmp_path / "r").exists()
+
+
+def test_the_reason_of_a_sample_that_raised_an_opencv_error_names_cv2(small_dataset, tmp_path):
+    """probe14: a sample that raised cv2.error read "error: error: OpenCV(...)" (the prefix, then the class's name)."""
+    import bevclassic as bc
+    from bevclassic.config import parse_overrides
+    from bevclassic.presets import resolve
+
+    _, cfg = resolve("paper-orb", parse_overrides(["aligner.options.scales=[1e-6]"]))  # OpenCV's resize asserts
+    run = bc.evaluate(small_dataset, tmp_path / "r", cfg, limit=1, plots=False)
+    row = json.loads((tmp_path / "r" / "predictions.jsonl").read_text().splitlines()[0])
+    assert run.errors == 1 and row["reason"].startswith("error: cv2.error: OpenCV("), row["reason"]
