@@ -372,3 +372,18 @@ def test_the_reason_of_a_sample_that_raised_an_opencv_error_names_cv2(small_data
     run = bc.evaluate(small_dataset, tmp_path / "r", cfg, limit=1, plots=False)
     row = json.loads((tmp_path / "r" / "predictions.jsonl").read_text().splitlines()[0])
     assert run.errors == 1 and row["reason"].startswith("error: cv2.error: OpenCV("), row["reason"]
+
+
+def test_an_osm_file_of_a_version_libosmium_refuses_names_the_line_of_its_osm_element(tmp_path):
+    """probe19: `<osm version='0.5'>` said "Can not read file with version 0.5" without a line (libosmium quotes
+    no value there)."""
+    pytest.importorskip("osmium")
+    from bevclassic.errors import InputError
+    from bevclassic.vector.osm import read_osm
+
+    path = tmp_path / "v5.osm"
+    path.write_text("<?xml version='1.0' encoding='UTF-8'?>\n<!-- an old extract -->\n"
+                    "<osm version='0.5' generator='x'>\n  <node id='1' lat='60.17' lon='24.94'/>\n</osm>\n")
+    with pytest.raises(InputError) as e:
+        read_osm(path)
+    assert str(e.value) == f"{path}:3, key 'osm.version': cannot read OSM data (Can not read file with version 0.5)"

@@ -503,6 +503,8 @@ def _line_of(path: Path, element: str, eid: str) -> int | None:
 
 
 _QUOTED = re.compile(r"'([^']*)'\s*$")
+#: libosmium's refusal of a file's version quotes no value: "Can not read file with version 0.5"
+_VERSION = re.compile(r"with version (\S+)\s*$")
 _ELEMENT_OPEN = re.compile(r"<(node|way|relation|nd|member|tag)\b[^<>]*$")
 _ID_VALUE = re.compile(r"\bid\s*=\s*[\"'](-?\d+)[\"']")
 
@@ -510,14 +512,20 @@ _ID_VALUE = re.compile(r"\bid\s*=\s*[\"'](-?\d+)[\"']")
 def _locate_xml_value(path: Path, message: str) -> tuple[int | None, str | None]:
     """(line, "element id.attribute") of the first attribute of a plain ``.osm`` whose value ends with the
     value libosmium's ``message`` quotes last (``wrong format for coordinate: 'abc'``; ``characters after
-    coordinate: '.5'`` of lat='60.1.5'), else (None, None)."""
-    m = _QUOTED.search(message)
+    coordinate: '.5'`` of lat='60.1.5'), or of the ``<osm version>`` it refuses, else (None, None)."""
+    version = _VERSION.search(message)
+    m = _QUOTED.search(message) or version
     if not _plain_xml(path) or m is None or not m.group(1):
         return None, None
-    pat = re.compile(r"(\w+)\s*=\s*[\"'][^\"'<>]*" + re.escape(m.group(1)) + r"[\"']")
+    if version:  # the <osm> element's, not the XML declaration's
+        pat = re.compile(r"<osm\b[^<>]*?\b(version)\s*=\s*[\"']" + re.escape(m.group(1)) + r"[\"']")
+    else:
+        pat = re.compile(r"(\w+)\s*=\s*[\"'][^\"'<>]*" + re.escape(m.group(1)) + r"[\"']")
     with open(path, encoding="utf-8", errors="replace") as f:
         for i, text in enumerate(f, 1):
             hit = pat.search(text)
+            if hit and version:
+                return i, "osm.version"
             if hit:
                 tag = _ELEMENT_OPEN.search(text[:hit.start()])
                 elem = tag.group(1) if tag else None
