@@ -387,3 +387,31 @@ def test_an_osm_file_of_a_version_libosmium_refuses_names_the_line_of_its_osm_el
     with pytest.raises(InputError) as e:
         read_osm(path)
     assert str(e.value) == f"{path}:3, key 'osm.version': cannot read OSM data (Can not read file with version 0.5)"
+
+
+# --- the learned retriever's threads: set while it computes, the caller's count kept --------------------------
+def test_the_learned_retrievers_threads_apply_while_it_computes_and_leave_the_callers(small_dataset, tmp_path,
+                                                                                     monkeypatch):
+    """probe16: LearnedRetriever(threads=N) called torch.set_num_threads(N) at construction: process-wide, the
+    caller's own torch code ran on N threads from then on."""
+    torch = pytest.importorskip("torch")
+    from bevclassic.dataset import Dataset
+    from bevclassic.learned.retriever import LearnedRetriever
+    from bevclassic.raster import CLASSES
+
+    model = _model(tmp_path / "m.pt", CLASSES)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        r = LearnedRetriever(LearnedRetriever.Config(model=str(model), threads=1))
+        assert torch.get_num_threads() == 2
+        seen = []
+        encode = r.model.encode_map
+        monkeypatch.setattr(r.model, "encode_map", lambda x: (seen.append(torch.get_num_threads()), encode(x))[1])
+        ds = Dataset(small_dataset)
+        s = ds.samples[0]
+        index = r.prepare(ds.load_map(s.map).crop(s.window) if s.window else ds.load_map(s.map), ds.grid(s))
+        r.retrieve(ds.load_query(s), index)
+        assert seen == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

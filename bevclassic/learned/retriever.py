@@ -6,6 +6,7 @@ needs torch (``pip install 'bevclassic[learned]'``) and a model file written by
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -68,7 +69,7 @@ class LearnedRetriever:
             (for a model trained on another machine); unused by the tiny backbone.
         device : torch device, "cpu" by default.
         candidates : how many ranked cells to return.
-        threads : torch CPU threads (0 = leave torch's default).
+        threads : torch CPU threads while the retriever computes (0 = leave torch's own count).
         """
 
         model: str = ""
@@ -85,8 +86,6 @@ class LearnedRetriever:
                               "(train one with: bevclassic train-retriever DATASET --out MODEL)")
         if config.candidates < 1:
             raise ConfigError(f"retriever[learned].candidates must be >= 1, got {config.candidates}")
-        if config.threads > 0:
-            torch.set_num_threads(config.threads)
         from .nets import load_model
 
         self.model = load_model(config.model, backbone_weights=config.backbone_weights,
@@ -100,6 +99,21 @@ class LearnedRetriever:
     @property
     def classes(self) -> tuple[str, ...]:
         return self.model.classes
+
+    @contextmanager
+    def _threads(self):
+        """torch's CPU threads set to ``threads`` while this retriever computes, the caller's count restored
+        after: ``torch.set_num_threads`` is process-wide, and setting it once at construction changed the
+        threads of the caller's own torch code (probe16). A pair of calls costs about 2 us."""
+        n = self.config.threads
+        before = self._torch.get_num_threads() if n > 0 else None
+        if before is not None and before != n:
+            self._torch.set_num_threads(n)
+        try:
+            yield
+        finally:
+            if before is not None and before != n:
+                self._torch.set_num_threads(before)
 
     def _tensor(self, array: np.ndarray):
         return self._torch.from_numpy(np.ascontiguousarray(array))[None].to(self.config.device)
@@ -132,7 +146,7 @@ class LearnedRetriever:
         if problem:
             raise InputError(problem, file=self.config.model, key="classes")
         x = map_input(window, self.model.classes, resolution=cfg.resolution)
-        with self._torch.inference_mode():
+        with self._threads(), self._torch.inference_mode():
             tokens = self.model.encode_map(self._tensor(x))
         return LearnedIndex(grid, tokens)
 
@@ -142,7 +156,7 @@ class LearnedRetriever:
 
         cfg = self.model.cfg
         q = query_input(query, self.model.classes, resolution=cfg.resolution, size_m=cfg.query_size_m)
-        with self._torch.inference_mode():
+        with self._threads(), self._torch.inference_mode():
             out = self.model.score(self._tensor(q), index.tokens)
         return out[0].float().cpu().numpy().reshape(cfg.grid_shape)
 
