@@ -361,8 +361,23 @@ def _check_config(out: Path, record: dict) -> list[str]:
             record = dict(record, earlier_versions=list(old.get("earlier_versions") or []) + [before])
         elif old is not None and old.get("earlier_versions"):
             record = dict(record, earlier_versions=old["earlier_versions"])
+        if old is not None and old.get("foreign_lines"):  # _record_foreign_lines: the folder's first eval's
+            record = dict(record, foreign_lines=True)
     atomic_write_text(path, json.dumps(record, indent=2, allow_nan=False) + "\n")
     return notes
+
+
+def _record_foreign_lines(out: Path) -> None:
+    """Mark the run folder's config.json: its first eval took prediction lines another tool wrote (kept by
+    :func:`_check_config` on every later call)."""
+    path = out / CONFIG_FILE
+    record = json.loads(path.read_text(encoding="utf-8"))
+    atomic_write_text(path, json.dumps({**record, "foreign_lines": True}, indent=2, allow_nan=False) + "\n")
+
+
+def _has_foreign_lines(out: Path) -> bool:
+    record = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
+    return bool(record.get("foreign_lines"))
 
 
 def _drop_lines(path: Path, ids: set[str]) -> None:
@@ -576,7 +591,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                      f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
             if foreign:
                 taken = sum(1 for k, p in earlier.items() if k in wanted and DIGEST_KEY not in p.extra)
-                if taken:
+                if taken:  # recorded: the report and eval-compare say it on every later call too
+                    _record_foreign_lines(out)
                     tell(f"{taken} line(s) of {PREDICTIONS_FILE} were there before this run (the folder had no "
                          f"{CONFIG_FILE}): scored as they are, as if localized by preset {label!r} (the report and "
                          f"{CONFIG_FILE} name this run's config, not what wrote them)")
@@ -624,7 +640,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         preds = read_predictions(pred_path)
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
-                           plots=plots, wall_s=wall, workers=workers, new=len(todo), call=call["id"])
+                           plots=plots, wall_s=wall, workers=workers, new=len(todo), call=call["id"],
+                           foreign=_has_foreign_lines(out))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
     if metrics.get("p_2m_uncalibrated"):
         tell(f"p_2m is not calibrated here: {metrics['p_2m_uncalibrated']}")
@@ -841,9 +858,11 @@ def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:
 
 def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: Sequence[str], label: str,
                config: dict, plots: bool = True, wall_s: float | None = None, workers: int = 1,
-               new: int = 0, call: str | None = None) -> list[Path]:
+               new: int = 0, call: str | None = None, foreign: bool = False) -> list[Path]:
     """Write the plots, report.md and, last, metrics.json (with ``call``, the id config.json records for
-    this call) for a run folder from its predictions: a metrics.json of this call says the rest is written."""
+    this call) for a run folder from its predictions: a metrics.json of this call says the rest is written.
+    ``foreign``: the folder's first eval took lines another tool wrote; metrics.json's ``foreign_lines`` counts
+    those still scored (lines without bevclassic's digest)."""
     from . import metrics as M
     from .integrity import estimates_p_2m
     from .report import write_report
@@ -888,6 +907,10 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             key = str(p.extra.get("reason", "unknown")).split(":")[0]
             failures[key] = failures.get(key, 0) + 1
     metrics["failures"] = failures
+    if foreign:
+        n = sum(1 for i in ids if i in preds and DIGEST_KEY not in preds[i].extra)
+        if n:  # "Evaluation: preset `fast`" of lines fast did not write, said nowhere after the first call
+            metrics["foreign_lines"] = n
     if call is not None:
         metrics["call"] = call
     pictures: list[Path] = []

@@ -415,3 +415,29 @@ def test_the_learned_retrievers_threads_apply_while_it_computes_and_leave_the_ca
         assert seen == [1] and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+# --- another tool's lines scored in a run folder: said by the report and eval-compare, not only once ------------
+def test_another_tools_lines_in_a_run_folder_are_said_by_every_report_and_by_eval_compare(small_dataset, tmp_path,
+                                                                                         capsys):
+    """probe20: lines dropped into an empty folder were said once, by the first eval's note; report.md and
+    eval-compare then named the run "preset `fast`" as if fast had written them."""
+    import bevclassic as bc
+    from bevclassic.cli import main
+
+    out = tmp_path / "r"
+    out.mkdir()
+    first = json.loads((small_dataset / "samples.jsonl").read_text().splitlines()[0])
+    (out / "predictions.jsonl").write_text(json.dumps({"id": first["id"], "pose": first["pose"], "ok": True}) + "\n")
+    bc.evaluate(small_dataset, out, plots=False)
+    said = ("- 1 of the scored lines were in the run folder before its first eval (another tool's): scored as they "
+            "are; preset `fast` and the stages below are this run's config, not what wrote them")
+    assert said in (out / "report.md").read_text()
+    run = bc.evaluate(small_dataset, out, plots=False)  # a later call: the folder has a config.json now
+    assert run.metrics["foreign_lines"] == 1 and said in (out / "report.md").read_text()
+    capsys.readouterr()
+    assert main(["eval-compare", str(out)]) == 0
+    assert ("note: lines another tool wrote are scored in r (1): the preset column does not name what wrote them"
+            in capsys.readouterr().err)
+    plain = bc.evaluate(small_dataset, tmp_path / "p", plots=False)
+    assert "foreign_lines" not in plain.metrics and "another tool's" not in (tmp_path / "p" / "report.md").read_text()
