@@ -681,6 +681,39 @@ def _preset_named(cfg: Mapping) -> str | None:
     return None
 
 
+#: the most preset changes metrics.json lists (``--set`` of a few keys; a JSON file may change many)
+MAX_PRESET_CHANGES = 12
+
+
+def preset_changes(label: str, cfg: Mapping) -> list[str]:
+    """``key=value`` (as ``--set`` spells them) of every option in which ``cfg`` differs from the built-in preset
+    ``label`` names; [] when it is that preset, or ``label`` names none. A stage of another name is said by its
+    name alone (its options are another stage's). A run with ``--set`` is recorded under its preset's name, and
+    its report and eval-compare's row read as the preset's own."""
+    from .presets import PRESETS, resolve
+
+    if label not in PRESETS:
+        return []
+    try:
+        base = resolve(label)[1]
+    except ConfigError:  # a preset whose extra is missing
+        return []
+    out: list[str] = []
+
+    def walk(a, b, key: str) -> None:
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            if a.get("name", b.get("name")) != b.get("name"):  # another stage: its name says it
+                out.append(f"{key}.name={b.get('name')}")
+                return
+            for k in sorted(set(a) | set(b), key=str):
+                walk(a.get(k), b.get(k), f"{key}.{k}" if key else str(k))
+        elif a != b:
+            out.append(f"{key}={b if isinstance(b, str) else json.dumps(b)}")
+
+    walk(base, cfg, "")
+    return out
+
+
 def check_limits() -> None:
     """Raise :class:`InputError` naming the variable when ``$BEVCLASSIC_INDEX_CACHE_MAX_GB``,
     ``$BEVCLASSIC_MAX_POINTS`` or ``$BEVCLASSIC_MAX_RASTER_MB`` holds no valid limit. They are read
@@ -875,6 +908,11 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
         preds = {k: dataclasses.replace(p, p_2m=None, hypotheses=()) for k, p in preds.items()}
     metrics, per_sample = M.score(ds, preds, ids=ids)
     metrics["preset"] = label
+    changes = preset_changes(label, config)
+    if changes:  # a run with --set was "preset fast" in its report and eval-compare's row, as the preset's own
+        more = len(changes) - MAX_PRESET_CHANGES
+        metrics["preset_changes"] = changes[:MAX_PRESET_CHANGES] + ([f"... {more} more (config.json)"] if more > 0
+                                                                    else [])
     metrics["frames"] = config.get("frames", 1)
     # what top-1x1 / top-3x3 are measured on, and the cells' size over the scored samples (the report
     # sets them beside the paper's 50 m cells; eval-compare notes runs on different grids)

@@ -57,6 +57,8 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
              f"localized ok {o['n_ok']})"
              + (f"; {metrics['n_unscored']} more without a ground-truth pose: localized (predictions.jsonl), "
                 "not scored" if metrics.get("n_unscored") else ""),
+             *([f"- changed from preset `{label}`: " + ", ".join(f"`{c}`" for c in metrics["preset_changes"])]
+               if metrics.get("preset_changes") else []),
              *([f"- {metrics['foreign_lines']} of the scored lines were in the run folder before its first eval "
                 f"(another tool's): scored as they are; preset `{label}` and the stages below are this run's "
                 "config, not what wrote them"] if metrics.get("foreign_lines") else []),
@@ -326,8 +328,9 @@ def _check_metrics(m: dict, path: Path) -> None:
 def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     """What makes the rows of :func:`compare_table` not a paired comparison: runs of different
     datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``); and
-    runs on different grids (metrics.json's ``grid``, cells of another size); runs scoring another tool's
-    lines (``foreign_lines``); and runs whose p_2m is not calibrated (metrics.json's ``p_2m_uncalibrated``)."""
+    runs on different grids (metrics.json's ``grid``, cells of another size); runs changed from their preset
+    (``preset_changes``) or scoring another tool's lines (``foreign_lines``); and runs whose p_2m is not
+    calibrated (metrics.json's ``p_2m_uncalibrated``)."""
     # by position, not by name: two runs of one name (runs/a/fast, runs/b/fast) were one entry, and a
     # --limit run beside a full one went without the note
     by_ds: dict[str, list[tuple[str, object, object]]] = {}
@@ -354,6 +357,10 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
         parts = "; ".join(f"{name}: {text}" for name, text in known)
         notes.append(f"the runs' top-1x1 / top-3x3 are measured on different grids ({parts}): those columns are "
                      f"not comparable")
+    changed = [f"{name}: {', '.join(m['preset_changes'])}" for name, m, _ in runs if m.get("preset_changes")]
+    if changed:  # a run with --set beside its plain preset: one preset name in the column, two configs
+        notes.append(f"runs changed from their preset ({'; '.join(changed)}): the preset column names the preset "
+                     f"they started from")
     taken = [f"{name} ({m['foreign_lines']})" for name, m, _ in runs if m.get("foreign_lines")]
     if taken:  # the preset column names the config of the lines eval localized, not of these
         notes.append(f"lines another tool wrote are scored in {', '.join(taken)}: the preset column does not name "

@@ -441,3 +441,25 @@ def test_another_tools_lines_in_a_run_folder_are_said_by_every_report_and_by_eva
             in capsys.readouterr().err)
     plain = bc.evaluate(small_dataset, tmp_path / "p", plots=False)
     assert "foreign_lines" not in plain.metrics and "another tool's" not in (tmp_path / "p" / "report.md").read_text()
+
+
+# --- a run with --set: its report and eval-compare say what it changed from its preset ---------------------------
+def test_a_run_changed_from_its_preset_says_so_in_its_report_and_in_eval_compare(small_dataset, tmp_path, capsys):
+    """probe18: `eval --set aligner.options.corridor_reach_m=60` wrote "Evaluation: preset `fast`", and
+    eval-compare's preset column "fast" beside a plain fast run, without a word of the difference."""
+    from bevclassic.cli import main
+
+    base = ["eval", str(small_dataset), "-q", "--no-plots", "--limit", "1"]
+    assert main([*base, "--out", str(tmp_path / "a")]) == 0
+    assert main([*base, "--out", str(tmp_path / "b"), "--set", "aligner.name=ecc"]) == 0  # another stage
+    report = (tmp_path / "b" / "report.md").read_text()
+    assert report.startswith("# Evaluation: preset `fast`")  # recorded under its preset's name, as before
+    assert "- changed from preset `fast`: `aligner.name=ecc`\n" in report
+    assert main([*base, "--out", str(tmp_path / "c"), "--set", "aligner.options.corridor_reach_m=60"]) == 0
+    assert "- changed from preset `fast`: `aligner.options.corridor_reach_m=60`\n" in (
+        tmp_path / "c" / "report.md").read_text()
+    assert "changed from preset" not in (tmp_path / "a" / "report.md").read_text()
+    capsys.readouterr()
+    assert main(["eval-compare", str(tmp_path / "a"), str(tmp_path / "c")]) == 0
+    assert ("note: runs changed from their preset (c: aligner.options.corridor_reach_m=60): the preset column names "
+            "the preset they started from") in capsys.readouterr().err
