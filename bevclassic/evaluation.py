@@ -8,6 +8,12 @@
     report.md          the paper's tables for this run, paper numbers beside
     *.png              error CDF, error histogram, robustness curve, score heat maps
 
+A call is finished when its metrics.json is written: the plots and report.md are written before it, and
+config.json (rewritten as each call starts) and metrics.json carry the same ``call`` id. A folder whose two
+ids differ (or whose metrics.json is missing) holds a call that stopped before it finished, whatever an
+earlier call left there; :func:`bevclassic.report.load_run` (``eval-compare``) says so, and the same
+command run again finishes it.
+
 Resumable: samples already in predictions.jsonl are skipped (a torn last line is
 repaired first), so a killed run restarted with the same command loses no finished
 sample and duplicates none. A sample that fails or raises is written with
@@ -42,6 +48,7 @@ import sys
 import time
 import traceback
 import unicodedata
+import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -241,7 +248,10 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
     except Exception as exc:  # noqa: BLE001 - one bad sample must become ok:false, not end the run
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
         where = f" ({Path(last.filename).name}:{last.lineno})" if last else ""
-        return _failed_prediction(sample_id, f"{ERROR_PREFIX}{type(exc).__name__}: {exc}{where}",
+        name = type(exc).__name__
+        if name == "error":  # OpenCV's class: the reason read "error: error: OpenCV(...) ..."
+            name = f"{type(exc).__module__}.{name}"
+        return _failed_prediction(sample_id, f"{ERROR_PREFIX}{name}: {exc}{where}",
                                   time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0,
                                   calibrated=calibrated)
 
@@ -351,8 +361,23 @@ def _check_config(out: Path, record: dict) -> list[str]:
             record = dict(record, earlier_versions=list(old.get("earlier_versions") or []) + [before])
         elif old is not None and old.get("earlier_versions"):
             record = dict(record, earlier_versions=old["earlier_versions"])
+        if old is not None and old.get("foreign_lines"):  # _record_foreign_lines: the folder's first eval's
+            record = dict(record, foreign_lines=True)
     atomic_write_text(path, json.dumps(record, indent=2, allow_nan=False) + "\n")
     return notes
+
+
+def _record_foreign_lines(out: Path) -> None:
+    """Mark the run folder's config.json: its first eval took prediction lines another tool wrote (kept by
+    :func:`_check_config` on every later call)."""
+    path = out / CONFIG_FILE
+    record = json.loads(path.read_text(encoding="utf-8"))
+    atomic_write_text(path, json.dumps({**record, "foreign_lines": True}, indent=2, allow_nan=False) + "\n")
+
+
+def _has_foreign_lines(out: Path) -> bool:
+    record = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
+    return bool(record.get("foreign_lines"))
 
 
 def _drop_lines(path: Path, ids: set[str]) -> None:
@@ -364,12 +389,18 @@ def _drop_lines(path: Path, ids: set[str]) -> None:
     atomic_write_bytes(path, b"".join(kept))
 
 
+def reads_own_classes(retriever) -> bool:
+    """Whether ``retriever`` reads classes of its own (a learned model's, by name: it says what it lacks through
+    its ``classes_problem``) rather than picking layers by :data:`bevclassic.raster.CLASSES`."""
+    return getattr(retriever, "classes_problem", None) is not None
+
+
 def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                outcome: str = "nothing was localized", retriever=None) -> dict[str, int]:
     """Stop before any work when the segmenter cannot run on the samples (a dataset without
-    sensors under ``--preset fusion``), or ``retriever`` cannot score their grids (a learned model of
-    other cells: its ``grid_problem``); returns {segmenter used: samples}. ``validate --preset``
-    runs the same check (``outcome``: what the refusal means there)."""
+    sensors under ``--preset fusion``), or ``retriever`` cannot read the dataset's classes or score their grids
+    (a learned model of other classes or cells: its ``classes_problem`` / ``grid_problem``); returns {segmenter
+    used: samples}. ``validate --preset`` runs the same check (``outcome``: what the refusal means there)."""
     from .segmentation.auto import plan
 
     name = cfg["segmenter"]["name"]
@@ -380,6 +411,11 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                            f"sample(s) lack (first: id {first.id!r}); {outcome}. Pick a "
                            f"segmenter that fits the data, e.g. --set segmenter.name=auto",
                            file=ds.root / "samples.jsonl", line=first.line, key="sensors")
+    classes_problem = getattr(retriever, "classes_problem", None)
+    problem = classes_problem(ds.classes) if classes_problem is not None else None
+    if problem:
+        raise DatasetError(f"retriever '{cfg['retriever']['name']}': {problem}; {outcome}",
+                           file=ds.root / "dataset.json", key="classes")
     grid_problem = getattr(retriever, "grid_problem", None)
     if grid_problem is not None:
         problems = []
@@ -458,6 +494,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         raise ConfigError(f"label must be a name on one line (no control characters), got {label!r:.60}")
     if not isinstance(plots, bool):  # plots="no" drew them
         raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
+    for name, hook in (("on_result", on_result), ("on_start", on_start), ("on_note", on_note)):
+        if hook is not None and not callable(hook):  # on_result=5 raised TypeError after the first sample
+            raise ConfigError(f"{name} must be a function (or None), got {hook!r:.40}")
     if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
         raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
                           f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")
@@ -499,8 +538,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     # in memory anyway, mapindex.MapIndexStore)
     from .mapindex import one_sample_map, samples_per_map
 
-    # a learned retriever reads its model's classes, whatever they are called (learned.data.classes_problem)
-    unread = None if cfg["retriever"]["name"] == "learned" else unread_classes_problem(ds.classes)
+    # a retriever that reads classes of its own (a learned model's, whatever they are called) says what it lacks
+    # through its classes_problem (_preflight); the others pick layers by raster.CLASSES. Told by the stage, not
+    # by the preset's name: a user's preset of the learned retriever was given the note of the others
+    unread = None if reads_own_classes(retriever) else unread_classes_problem(ds.classes)
     if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
         tell(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     uses = samples_per_map(ds.samples)
@@ -528,7 +569,10 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         # a folder holding predictions and no config.json: its lines are taken as this run's (the documented way
         # to score another tool's predictions), so which of them this run did not write is said below
         foreign = not (out / CONFIG_FILE).exists()
-        for text in _check_config(out, {"preset": label, "localizer": cfg,
+        # metrics.json of this call carries the same id: an earlier call's metrics (and report) beside this
+        # call's config.json, or a call stopped while it drew its plots, did read as a finished run
+        call = {"id": uuid.uuid4().hex[:16], "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        for text in _check_config(out, {"preset": label, "localizer": cfg, "call": call,
                                         "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
                                         "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}):
             tell(text)
@@ -547,7 +591,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                      f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
             if foreign:
                 taken = sum(1 for k, p in earlier.items() if k in wanted and DIGEST_KEY not in p.extra)
-                if taken:
+                if taken:  # recorded: the report and eval-compare say it on every later call too
+                    _record_foreign_lines(out)
                     tell(f"{taken} line(s) of {PREDICTIONS_FILE} were there before this run (the folder had no "
                          f"{CONFIG_FILE}): scored as they are, as if localized by preset {label!r} (the report and "
                          f"{CONFIG_FILE} name this run's config, not what wrote them)")
@@ -595,7 +640,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
 
         preds = read_predictions(pred_path)
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
-                           plots=plots, wall_s=wall, workers=workers, new=len(todo))
+                           plots=plots, wall_s=wall, workers=workers, new=len(todo), call=call["id"],
+                           foreign=_has_foreign_lines(out))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
     if metrics.get("p_2m_uncalibrated"):
         tell(f"p_2m is not calibrated here: {metrics['p_2m_uncalibrated']}")
@@ -604,10 +650,12 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
     if errors:
         first = errors[0]
-        line = f" (predictions.jsonl:{first.source[1]})" if first.source else ""
+        where = f"predictions.jsonl:{first.source[1]}" if first.source else "predictions.jsonl"
+        reason = " ".join(str(first.extra.get("reason", ""))[len(ERROR_PREFIX):].split())
+        if len(reason) > 300:  # cut mid-word, it read as the whole reason ("... the model does not r")
+            reason = f"{reason[:300]}... (cut: the whole reason is in {where})"
         tell(f"{len(errors)} of {len(samples)} sample(s) ended in an error, not a decline: they score as misses "
-             f"and are re-tried when this command runs again; first: {first.id}{line}: "
-             f"{' '.join(str(first.extra.get('reason', ''))[len(ERROR_PREFIX):].split())[:300]}")
+             f"and are re-tried when this command runs again; first: {first.id} ({where}): {reason}")
     want = cfg.get("frames", 1)
     fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < want}
     if fewer:
@@ -631,6 +679,39 @@ def _preset_named(cfg: Mapping) -> str | None:
         except ConfigError:  # a preset whose extra is missing (learned without torch)
             continue
     return None
+
+
+#: the most preset changes metrics.json lists (``--set`` of a few keys; a JSON file may change many)
+MAX_PRESET_CHANGES = 12
+
+
+def preset_changes(label: str, cfg: Mapping) -> list[str]:
+    """``key=value`` (as ``--set`` spells them) of every option in which ``cfg`` differs from the built-in preset
+    ``label`` names; [] when it is that preset, or ``label`` names none. A stage of another name is said by its
+    name alone (its options are another stage's). A run with ``--set`` is recorded under its preset's name, and
+    its report and eval-compare's row read as the preset's own."""
+    from .presets import PRESETS, resolve
+
+    if label not in PRESETS:
+        return []
+    try:
+        base = resolve(label)[1]
+    except ConfigError:  # a preset whose extra is missing
+        return []
+    out: list[str] = []
+
+    def walk(a, b, key: str) -> None:
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            if a.get("name", b.get("name")) != b.get("name"):  # another stage: its name says it
+                out.append(f"{key}.name={b.get('name')}")
+                return
+            for k in sorted(set(a) | set(b), key=str):
+                walk(a.get(k), b.get(k), f"{key}.{k}" if key else str(k))
+        elif a != b:
+            out.append(f"{key}={b if isinstance(b, str) else json.dumps(b)}")
+
+    walk(base, cfg, "")
+    return out
 
 
 def check_limits() -> None:
@@ -810,8 +891,11 @@ def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:
 
 def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: Sequence[str], label: str,
                config: dict, plots: bool = True, wall_s: float | None = None, workers: int = 1,
-               new: int = 0) -> list[Path]:
-    """Write metrics.json, report.md and plots for a run folder from its predictions."""
+               new: int = 0, call: str | None = None, foreign: bool = False) -> list[Path]:
+    """Write the plots, report.md and, last, metrics.json (with ``call``, the id config.json records for
+    this call) for a run folder from its predictions: a metrics.json of this call says the rest is written.
+    ``foreign``: the folder's first eval took lines another tool wrote; metrics.json's ``foreign_lines`` counts
+    those still scored (lines without bevclassic's digest)."""
     from . import metrics as M
     from .integrity import estimates_p_2m
     from .report import write_report
@@ -824,6 +908,11 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
         preds = {k: dataclasses.replace(p, p_2m=None, hypotheses=()) for k, p in preds.items()}
     metrics, per_sample = M.score(ds, preds, ids=ids)
     metrics["preset"] = label
+    changes = preset_changes(label, config)
+    if changes:  # a run with --set was "preset fast" in its report and eval-compare's row, as the preset's own
+        more = len(changes) - MAX_PRESET_CHANGES
+        metrics["preset_changes"] = changes[:MAX_PRESET_CHANGES] + ([f"... {more} more (config.json)"] if more > 0
+                                                                    else [])
     metrics["frames"] = config.get("frames", 1)
     # what top-1x1 / top-3x3 are measured on, and the cells' size over the scored samples (the report
     # sets them beside the paper's 50 m cells; eval-compare notes runs on different grids)
@@ -835,6 +924,10 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             used[n] = used.get(n, 0) + 1
     metrics["frames_used"] = {str(k): used[k] for k in sorted(used)}
     metrics["timing"] = _timing(preds, ids)
+    # each split's own mean over its scored samples (eval-compare --split showed the run's overall CPU beside a
+    # split's numbers, even of a split of 0 samples)
+    metrics["timing"]["split_mean_cpu_ms"] = {
+        name: _timing(preds, [s.id for s in M._split(per_sample, name)]).get("mean_cpu_ms") for name in M.SPLITS}
     if metrics["splits"]["overall"].get("integrity"):
         from .integrity import uncalibrated_reason
         from .localizer import LocalizerConfig
@@ -852,9 +945,12 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             key = str(p.extra.get("reason", "unknown")).split(":")[0]
             failures[key] = failures.get(key, 0) + 1
     metrics["failures"] = failures
-    files = []
-    atomic_write_text(out / METRICS_FILE, json.dumps(metrics, indent=2) + "\n")
-    files.append(out / METRICS_FILE)
+    if foreign:
+        n = sum(1 for i in ids if i in preds and DIGEST_KEY not in preds[i].extra)
+        if n:  # "Evaluation: preset `fast`" of lines fast did not write, said nowhere after the first call
+            metrics["foreign_lines"] = n
+    if call is not None:
+        metrics["call"] = call
     pictures: list[Path] = []
     if plots:
         from .plots import write_plots
@@ -865,9 +961,11 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
 
     # an earlier call's plot (other samples; --no-plots now) would pass for this run's
     remove_stale(out, set(PLOT_FILES), [p.name for p in pictures])
-    files.append(write_report(out / REPORT_FILE, metrics, config=config, label=label,
-                              dataset=str(ds.root), pictures=[p.name for p in pictures]))
-    return files + pictures
+    report = write_report(out / REPORT_FILE, metrics, config=config, label=label, dataset=str(ds.root),
+                          pictures=[p.name for p in pictures])
+    # last: a SIGTERM while the plots were drawn left metrics.json without report.md, read as a finished run
+    atomic_write_text(out / METRICS_FILE, json.dumps(metrics, indent=2) + "\n")
+    return [out / METRICS_FILE, report] + pictures
 
 
 def run_summary(metrics: dict) -> list[tuple[str, str]]:

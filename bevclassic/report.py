@@ -57,6 +57,11 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
              f"localized ok {o['n_ok']})"
              + (f"; {metrics['n_unscored']} more without a ground-truth pose: localized (predictions.jsonl), "
                 "not scored" if metrics.get("n_unscored") else ""),
+             *([f"- changed from preset `{label}`: " + ", ".join(f"`{c}`" for c in metrics["preset_changes"])]
+               if metrics.get("preset_changes") else []),
+             *([f"- {metrics['foreign_lines']} of the scored lines were in the run folder before its first eval "
+                f"(another tool's): scored as they are; preset `{label}` and the stages below are this run's "
+                "config, not what wrote them"] if metrics.get("foreign_lines") else []),
              f"- stages: segmenter `{config['segmenter']['name']}`, retriever `{config['retriever']['name']}`, "
              f"aligner `{config['aligner']['name']}`; frames {config['frames']}{_frames_used(metrics, config)}, "
              f"top_k {config['top_k']}",
@@ -241,10 +246,26 @@ def load_run(folder: str | Path) -> tuple[dict, dict]:
         if not isinstance(out[-1], dict):
             raise InputError(f"must be a JSON object, got {type(out[-1]).__name__}", file=p)
     _check_metrics(out[0], folder / "metrics.json")
+    unfinished = _unfinished(folder, *out)
+    if unfinished:
+        raise InputError(f"unfinished: {unfinished}; run the same eval command again to finish it (it resumes)",
+                         file=folder)
     if not isinstance(out[1].get("localizer", {}), dict):  # {"localizer": 5}: an AttributeError traceback
         raise InputError(f"must be an object of localizer options, got {out[1]['localizer']!r:.40}",
                          file=folder / "config.json", key="localizer")
     return out[0], out[1]
+
+
+def _unfinished(folder: Path, metrics: dict, record: dict) -> str:
+    """Why the run folder's last eval call did not finish (bevclassic.evaluation's ``call`` ids), or ""."""
+    call = record.get("call")
+    if isinstance(call, dict) and metrics.get("call") != call.get("id"):
+        # config.json is rewritten as a call starts, metrics.json written last as it ends
+        return (f"the eval started at {call.get('started', '?')} (config.json) stopped before it wrote its "
+                f"metrics.json (the metrics.json and report.md there, if any, are an earlier call's)")
+    if not (folder / "report.md").is_file():  # a folder of a version that wrote metrics.json first
+        return "metrics.json without report.md: the eval that wrote it stopped before it wrote its report"
+    return ""
 
 
 #: what :func:`compare_table` reads of every split of metrics.json
@@ -293,6 +314,12 @@ def _check_metrics(m: dict, path: Path) -> None:
     timing = m.get("timing")
     if timing is not None:
         number(timing.get("mean_cpu_ms") if isinstance(timing, dict) else timing, "timing.mean_cpu_ms")
+        by_split = timing.get("split_mean_cpu_ms")
+        if by_split is not None and not isinstance(by_split, dict):
+            raise InputError(f"must map splits to numbers, got {by_split!r:.40}", file=path,
+                             key="timing.split_mean_cpu_ms")
+        for k, v in (by_split or {}).items():
+            number(v, f"timing.split_mean_cpu_ms.{k}")
     frames = m.get("frames_used")
     if frames is not None and (not isinstance(frames, dict) or not all(str(k).isdigit() for k in frames)):
         raise InputError("must map frame counts (\"1\", \"2\", ...) to sample counts", file=path, key="frames_used")
@@ -301,7 +328,8 @@ def _check_metrics(m: dict, path: Path) -> None:
 def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     """What makes the rows of :func:`compare_table` not a paired comparison: runs of different
     datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``); and
-    runs on different grids (metrics.json's ``grid``, cells of another size); and runs whose p_2m is not
+    runs on different grids (metrics.json's ``grid``, cells of another size); runs changed from their preset
+    (``preset_changes``) or scoring another tool's lines (``foreign_lines``); and runs whose p_2m is not
     calibrated (metrics.json's ``p_2m_uncalibrated``)."""
     # by position, not by name: two runs of one name (runs/a/fast, runs/b/fast) were one entry, and a
     # --limit run beside a full one went without the note
@@ -329,6 +357,14 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
         parts = "; ".join(f"{name}: {text}" for name, text in known)
         notes.append(f"the runs' top-1x1 / top-3x3 are measured on different grids ({parts}): those columns are "
                      f"not comparable")
+    changed = [f"{name}: {', '.join(m['preset_changes'])}" for name, m, _ in runs if m.get("preset_changes")]
+    if changed:  # a run with --set beside its plain preset: one preset name in the column, two configs
+        notes.append(f"runs changed from their preset ({'; '.join(changed)}): the preset column names the preset "
+                     f"they started from")
+    taken = [f"{name} ({m['foreign_lines']})" for name, m, _ in runs if m.get("foreign_lines")]
+    if taken:  # the preset column names the config of the lines eval localized, not of these
+        notes.append(f"lines another tool wrote are scored in {', '.join(taken)}: the preset column does not name "
+                     f"what wrote them")
     raw = [name for name, m, _ in runs if m.get("p_2m_uncalibrated")]
     if raw:  # their ECE and coverage describe a score the p_2m tables were not fitted for
         notes.append(f"the p_2m of {', '.join(raw)} is not calibrated (its aligner lacks the evidence the tables "
@@ -341,6 +377,20 @@ def _covered(m: dict) -> int | None:
     n, u = m.get("n_samples"), m.get("n_unscored", 0)
     ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (n, u))
     return n + u if ok else None
+
+
+def split_cpu_ms(m: dict, split: str) -> float | None:
+    """A run's mean CPU ms per query over ``split``'s samples; a run folder of a version that timed the whole run
+    only gives its overall mean for every split (:func:`overall_cpu_only` names such runs)."""
+    timing = m.get("timing") or {}
+    by_split = timing.get("split_mean_cpu_ms")
+    return by_split.get(split) if isinstance(by_split, dict) and split in by_split else timing.get("mean_cpu_ms")
+
+
+def overall_cpu_only(m: dict, split: str) -> bool:
+    """Whether :func:`split_cpu_ms` of ``split`` is the run's overall mean, not the split's own."""
+    by_split = (m.get("timing") or {}).get("split_mean_cpu_ms")
+    return split != "overall" and not (isinstance(by_split, dict) and split in by_split)
 
 
 def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overall") -> str:
@@ -359,7 +409,7 @@ def compare_table(runs: Sequence[tuple[str, dict, dict]], *, split: str = "overa
         s = m["splits"][split]
         loc = rec.get("localizer", {})
         r, sr, h = s["recall_m"], s["scaled_recall_m"], s["heading_recall_deg"]
-        cpu = (m.get("timing") or {}).get("mean_cpu_ms")
+        cpu = split_cpu_ms(m, split)
         frames = loc.get("frames", "-")
         most = max((int(k) for k in (m.get("frames_used") or {})), default=None)
         if isinstance(frames, int) and most is not None and most < frames:

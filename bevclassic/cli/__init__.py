@@ -62,6 +62,25 @@ def whole_number(text: str, what: str, *, lo: int, hi: int | None = None) -> int
     return v
 
 
+def path(text: str) -> str:
+    """argparse type of every argument that names a file or folder (a preset too, which may be one): a path given
+    as an empty (or blank) string is a usage error. "" is the working folder to ``Path``: ``eval --out ""`` wrote
+    a run there, ``--preset ""`` ran the default, ``index --out ""`` and ``presets --write ""`` were taken as not
+    given."""
+    from .._io import is_empty_path
+
+    if is_empty_path(text):
+        raise argparse.ArgumentTypeError(_empty_path_text())
+    return text
+
+
+def _empty_path_text() -> str:
+    """What :func:`path` says, after argparse's "argument NAME: " (the library's message for an empty path)."""
+    from .._io import empty_path_message
+
+    return empty_path_message("").removeprefix(": ")
+
+
 def add_allow_outside(p) -> None:
     """``--allow-outside-paths``: the flag the dataset reader's refusal of such a path names, on
     every command that opens a dataset."""
@@ -89,11 +108,23 @@ class UsageExit(SystemExit):
         self.message = message
 
 
+class EmptyPathExit(UsageExit):
+    """A path argument given as "" (:func:`path`): said by :func:`main` as the command's failure, exit 2, with
+    ``--json`` in the command's own shape (a script's unset variable, not a mistyped command line)."""
+
+    def __init__(self, command: str, message: str):
+        super().__init__(message)
+        self.command = command
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse's parser, whose usage error keeps its message (for the ``--json`` object); what it
     prints and its exit code are argparse's own."""
 
     def error(self, message):
+        words = self.prog.split()
+        if message.endswith(f": {_empty_path_text()}") and len(words) > 1:  # a command's path (path())
+            raise EmptyPathExit(words[1], message)
         self.print_usage(sys.stderr)
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise UsageExit(message)
@@ -129,32 +160,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-#: the arguments of every command that name a file or folder
-_PATH_ARGUMENTS = {"out", "dataset", "datasets", "preset", "runs", "source", "target", "val", "write",
-                   "backbone_weights", "logdir", "map", "dataroot"}
-
-
-def _empty_path_argument(parser: argparse.ArgumentParser, args) -> str | None:
-    """The name of a path argument given as an empty (or blank) string, as its command spells it, or None.
-    "" is the working folder to ``Path``: ``eval --out ""`` wrote a run there, ``--preset ""`` ran the default,
-    ``index --out ""`` and ``presets --write ""`` were taken as not given."""
-    def actions(p):
-        for a in p._actions:
-            if isinstance(a, argparse._SubParsersAction):
-                for sub in a.choices.values():
-                    yield from actions(sub)
-            else:
-                yield a
-    from .._io import is_empty_path
-
-    names = {a.dest: (a.option_strings[0] if a.option_strings else a.dest) for a in actions(parser)}
-    for dest in sorted(_PATH_ARGUMENTS & set(vars(args))):
-        value = getattr(args, dest)
-        if any(is_empty_path(v) for v in (value if isinstance(value, list) else [value])):
-            return names.get(dest, dest)
-    return None
-
-
 class Terminated(BaseException):
     """SIGTERM arrived (``timeout``, a batch scheduler): unwinds like KeyboardInterrupt."""
 
@@ -185,14 +190,47 @@ def _with_flag_hint(e: BevError, args) -> str:
     return msg.replace(RAISE_LIMIT_HINT, f"{RAISE_LIMIT_HINT} or --max-raster-mb MiB")
 
 
+#: whether the running command printed its own ``--json`` result (:func:`print_json`): an exit after it then
+#: prints no error object (set and read by :func:`main`'s one call)
+_result_printed = False
+
+
+def print_json(obj, **dumps) -> None:
+    """Print a command's ``--json`` result: one object on stdout, flushed, with SIGINT and SIGTERM held until it
+    is out and recorded. A Ctrl-C landing after a command printed its object, before :func:`main` returned,
+    added the ``{"error": "interrupted"}`` object: stdout held two (tidy19)."""
+    global _result_printed
+    import json
+
+    text = json.dumps(obj, **dumps)
+    pending: list[int] = []
+    # Python's handlers, not the thread's signal mask: another thread (tqdm's monitor, torch's) takes a signal
+    # the main thread blocks, and its Python handler then runs in the main thread all the same
+    try:
+        before = {s: signal.signal(s, lambda signum, frame: pending.append(signum))
+                  for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread (an embedding application): signals are left alone
+        before = {}
+    try:
+        print(text, flush=True)
+        _result_printed = True
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+        if pending:  # handled now, as it would have been: the object is out
+            handler = before.get(pending[0])
+            if callable(handler):
+                handler(pending[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(pending[0])
+
+
 def failed(args, message: str, code: int) -> int:
     """Say a command's failure on stderr and, for ``--json``, as the one JSON object on stdout
     (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way)."""
     print(f"bevclassic {args.command}: error: {message}", file=sys.stderr)
     if getattr(args, "json", False) and args.command == "validate":  # its report's own shape: one object either way
-        import json
-
-        print(json.dumps({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2))
+        print_json({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2)
     elif getattr(args, "json", False):
         _json_error(message, code)
     return code
@@ -200,8 +238,12 @@ def failed(args, message: str, code: int) -> int:
 
 def _json_error(message: str, code: int) -> None:
     """The ``--json`` object of an exit that is not the command's own result, after whatever the
-    command already wrote to stdout (flushed first: nothing written is lost or reordered)."""
+    command already wrote to stdout (flushed first: nothing written is lost or reordered); none after the
+    command's own object (:func:`print_json`), which stdout already holds."""
     import json
+
+    if _result_printed:
+        return
 
     try:
         sys.stdout.flush()
@@ -211,10 +253,14 @@ def _json_error(message: str, code: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global _result_printed
+    _result_printed = False
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+    except EmptyPathExit as e:  # `--out "$OUT"` with OUT unset
+        return failed(argparse.Namespace(command=e.command, json=_asks_json(argv)), e.message, 2)
     except UsageExit as e:  # argparse's usage line and message were printed, and its exit code stays
         if _asks_json(argv):
             _json_error(e.message, e.code)
@@ -224,11 +270,6 @@ def main(argv: list[str] | None = None) -> int:
         if _asks_json(argv):
             _json_error("no command given", 2)
         return 2
-    empty = _empty_path_argument(parser, args)
-    if empty:  # `--out "$OUT"` with OUT unset: "" is the working folder to every path call
-        from .._io import empty_path_message
-
-        return failed(args, empty_path_message(f"argument {empty}"), 2)
     module = importlib.import_module(args._module)
     previous = None
     try:

@@ -1,18 +1,20 @@
 """``bevclassic validate DATASET``: check a dataset against format v1."""
 from __future__ import annotations
 
-import json
 import sys
+
+from . import path, print_json
 
 
 def add_arguments(p):
     p.epilog = ("The format (dataset.json, samples.jsonl, maps, predictions, metrics and bevclassic's "
                 "extensions) is described in docs/dataset-format.md of the bevclassic repository.")
-    p.add_argument("dataset", help="dataset folder (with dataset.json and samples.jsonl)")
+    p.add_argument("dataset", type=path, help="dataset folder (with dataset.json and samples.jsonl)")
     p.add_argument("--shallow", action="store_true", help="do not open rasters and sensor files")
-    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout: valid, errors, warnings and the summary "
+    p.add_argument("--json", action="store_true",
+                   help="print the report as JSON on stdout: valid, errors, warnings and the summary "
                         "(also when the dataset is invalid; the exit code is 1 then)")
-    p.add_argument("--preset", default=None,
+    p.add_argument("--preset", type=path, default=None,
                    help="check the dataset against this localizer config (a preset name, JSON file or eval "
                         "run folder): its stages' options, the query sizes its retriever needs, the sensors its "
                         "segmenter needs (default: fast)")
@@ -55,17 +57,23 @@ def run(args) -> int:
                                            query_resolutions_m=resolutions)
     if ds is not None:  # eval's own check: `validate --preset lidar` said valid where eval refused every sample
         from ..errors import DatasetError
-        from ..evaluation import _preflight
+        from ..evaluation import _preflight, reads_own_classes
 
         try:
             _preflight(ds, ds.samples, config, outcome="eval with this config would localize nothing",
                        retriever=localizer.retriever)
         except DatasetError as e:
             errors.append(str(e))
+        if reads_own_classes(localizer.retriever):  # eval gives the unread-classes note by the same rule
+            from ..dataset import unread_classes_problem
+
+            unread = unread_classes_problem(ds.classes)
+            told = str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")) if unread else None
+            summary["warnings"] = [w for w in summary.get("warnings", []) if w != told]
     if args.json:  # one machine-readable report, valid or not (every error: the list is in memory anyway)
         report = {"valid": not errors, "errors": errors, "warnings": summary.get("warnings", [])}
         report.update((k, v) for k, v in summary.items() if k not in report)
-        print(json.dumps(report, indent=2))
+        print_json(report, indent=2)
     warnings = summary.get("warnings", [])
     shown, more = _capped(warnings, args.max_errors)
     for w in shown:
