@@ -5,7 +5,7 @@ load inside the functions that need them. The API in a few names::
 
     import bevclassic as bc
     result = bc.localize(query_bitmask, map_bitmask, resolution=0.5, bounds=(x0, y0, x1, y1))
-    accept = result.ok and result.p_2m >= 0.9  # as `bevclassic localize` decides ACCEPT (accept_p_2m)
+    accept = result.accepted                  # ACCEPT / REJECT at accept_p_2m; None where p_2m is unrated
     loc = bc.Localizer()                      # the CLI's default preset
     loc = bc.Localizer(bc.preset("accurate"))
     ds = bc.Dataset("data/town")

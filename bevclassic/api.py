@@ -154,16 +154,18 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         or nested), used when no ``localizer`` is given (with one, they are refused: its
         configuration is the one used).
     localizer : Localizer, optional
-        Reuse one across calls (its stages are built once).
+        Reuse one across calls: its stages are built once, and the index of the map is kept for the next
+        call with the same map (the retriever indexes the whole map, as ``bevclassic eval`` does, so a
+        call with a new localizer on a city-sized map spends most of its time on that index).
 
     Returns
     -------
     LocalizationResult
         ``.ok`` (a pose was found), ``.pose`` (:class:`~bevclassic.geometry.Pose2D`, world frame),
         ``.p_2m``, ``.hypotheses``, ``.reason`` when not ok. ``ok`` is not a decision to use the
-        pose: ``bevclassic localize`` calls it ACCEPT when ``ok and p_2m >= accept_p_2m`` (0.9 by
-        default; a feature-matching aligner's p_2m is not calibrated, and with ``calibration``
-        ``none`` p_2m is 0 and there are no hypotheses).
+        pose; ``.accepted`` is (``bevclassic localize``'s ACCEPT / REJECT): a pose with ``p_2m >=
+        accept_p_2m`` (0.9 by default), None (UNRATED) where p_2m is not calibrated (a
+        feature-matching aligner) or not estimated (``calibration`` ``none``: p_2m 0, no hypotheses).
     """
     from .grid import SearchGrid, grid_spec
     from .localizer import Localizer
@@ -194,5 +196,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         cut = f"cell_m {cell_m:g}" if cell_m is not None else f"grid_cells {grid.cells}"
         raise ValueError(f"{cut} cuts the window {grid.window} into cells of "
                          f"{min(grid.cell_size):g} m, finer than the map's {m.frame.resolution:g} m pixels")
-    win = m.crop(grid.window)
-    return localizer.localize(SensorInput(sensors={}, context={}, query=q), win, grid)
+    # the window as a view of the whole map's index, as eval serves a dataset's windows: the same answer and a
+    # p_2m on the evidence its tables were fitted on (a window index of the crop ranks cells near the edge
+    # differently)
+    return localizer.localize_map(SensorInput(sensors={}, context={}, query=q), m, grid)

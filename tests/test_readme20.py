@@ -88,16 +88,16 @@ def test_python_example_prints_the_line_its_comment_shows(monkeypatch, capsys):
 
 
 def test_python_example_is_accepted_within_2_m(monkeypatch, capsys):
-    """The README's rule ``result.ok and result.p_2m >= 0.9`` is what localize calls ACCEPT, and it holds
-    here: the example's pose is within 2 m of the pose it rendered the query at."""
+    """The README's rule, ``result.accepted`` (ACCEPT when ``p_2m >= 0.9``), is what localize calls ACCEPT, and
+    it holds here: the example's pose is within 2 m of the pose it rendered the query at."""
     ns, code, _ = _run_python_example(monkeypatch, capsys)
-    assert "`result.ok and result.p_2m >= 0.9`" in _section("Python API")
+    assert "`result.accepted`" in _section("Python API") and "`p_2m >= 0.9`" in _section("Python API")
     from bevclassic.localizer import LocalizerConfig
 
     assert LocalizerConfig().accept_p_2m == 0.9  # the number the README gives
     tx, ty, _ = map(float, re.search(r"bc\.Pose2D\(([-\d.]+), ([-\d.]+), ([-\d.]+)\)", code).groups())
     result = ns["result"]
-    assert result.ok and result.p_2m >= 0.9
+    assert result.ok and result.p_2m >= 0.9 and result.accepted is True
     assert math.hypot(result.pose.x - tx, result.pose.y - ty) < 2.0
 
 
@@ -329,15 +329,15 @@ def test_readme_speed_numbers_are_speed_session19_md():
 
 
 def test_localize_docstring_on_calibration_none(monkeypatch, capsys):
-    """bc.localize's docstring: with calibration none p_2m is 0 and there are no hypotheses (so no
-    ACCEPT by the README's rule), while the pose is still found."""
+    """bc.localize's docstring: with calibration none p_2m is 0 and there are no hypotheses, and the decision
+    is UNRATED (accepted None), while the pose is still found."""
     import bevclassic as bc
 
-    assert "``none`` p_2m is 0 and there are no hypotheses" in " ".join(bc.localize.__doc__.split())
+    assert "``none``: p_2m 0, no hypotheses" in " ".join(bc.localize.__doc__.split())
     ns, code, _ = _run_python_example(monkeypatch, capsys)
     result = bc.localize(ns["query"], ns["bits"], resolution=0.5, bounds=ns["bounds"], window=(50, 50, 550, 550),
                          overrides={"calibration": "none"})
-    assert result.ok and result.p_2m == 0.0 and result.hypotheses == ()
+    assert result.ok and result.p_2m == 0.0 and result.hypotheses == () and result.accepted is None
     assert result.pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 2.0
 
 

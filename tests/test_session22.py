@@ -72,3 +72,21 @@ def test_accepted_is_localize_s_decision_and_unrated_where_p_2m_is_not_calibrate
     assert Localizer(resolve("fast", {"calibration": "none"})[1]).localize_sample(ds, s).accepted is None
     assert Localizer(resolve("paper-orb")[1]).localize_sample(ds, s).accepted is None
     assert "accepted=" in repr(r)
+
+
+def test_bc_localize_gives_eval_s_answer(noisy_town):
+    """bc.localize with a dataset's map, query and window answers as eval does (it searched a window index of the
+    crop before)."""
+    import bevclassic as bc
+
+    ds = noisy_town
+    loc = bc.Localizer(resolve("fast")[1])
+    ref = Localizer(resolve("fast")[1])
+    for s in ds.samples[:3]:
+        want = ref.localize_sample(ds, s)
+        grid = ds.grid(s)
+        got = bc.localize(ds.load_query(s), ds.load_map(s.map), window=grid.window, grid_cells=grid.cells,
+                          localizer=loc)
+        assert (got.pose.x, got.pose.y, got.pose.yaw, got.p_2m) == (want.pose.x, want.pose.y, want.pose.yaw,
+                                                                    want.p_2m), s.id
+        assert got.accepted == want.accepted
