@@ -21,7 +21,12 @@ Writes into a folder::
                          feature matches (``matches`` with ``query_points`` /
                          ``map_points``) drawn as lines when the aligner provides them
     bundle.json          every number: config, truth, prediction, errors, cell scores,
-                         candidates, each alignment, timings, scalar debug values
+                         candidates, each alignment, timings, scalar debug values, and
+                         where a window search met and lost the truth (``window_search``,
+                         :func:`~bevclassic.diagnosis.window_search_verdict`: coarse or fine
+                         stage, the truth's cell rank, a search loss or a score loss), also
+                         the composite's second title line and ``bevclassic localize``'s
+                         ``verdict``
 
 Pure numpy + OpenCV (no matplotlib), so it runs anywhere the pipeline runs; the drawing
 primitives are :mod:`bevclassic.viz`'s.
@@ -318,6 +323,14 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
         pimg = _places_picture(window, result, truth, place_verdict, base)
         files["places"] = save_rgb(out / "places.png", pimg).name
         panels.append(label(pimg, "place search: shortlist, rescored, truth green, answer red"))
+    window_verdict = None
+    if truth is not None and place_verdict is None:
+        from .diagnosis import window_search_verdict
+
+        # where the window search met and lost the truth; with the query, a fine-stage loss is told a search
+        # loss from a score loss
+        window_verdict = window_search_verdict(result, truth, grid, aligner=localizer.aligner, query=result.query,
+                                               window=window)
     ov = _overlay(window, result, truth)
     if ov is not None:
         files["overlay"] = save_rgb(out / "overlay.png", ov).name
@@ -356,8 +369,6 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
                "heading_deg": math.degrees(result.pose.yaw_error(truth))}
     true_cell = grid.cell_of(truth.xy) if truth is not None and grid.contains(truth.xy) else None
     rated = integrity.estimates_p_2m(localizer.config)
-    # an aligner the tables were not fitted on writes a p_2m, but no threshold on it means anything
-    calibrated = rated and integrity.uncalibrated_reason(localizer.config) is None
     bundle = {
         "sample": sample_id,
         "config": config_record if config_record is not None else localizer.config.to_mapping(),
@@ -367,8 +378,7 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
         # calibration none estimates no p_2m: null, as predictions.jsonl leaves it out (0.0 read as a
         # confident rejection)
         "confidence": result.confidence, "p_2m": result.p_2m if rated else None,
-        "accept": (bool(result.pose is not None and result.p_2m >= localizer.config.accept_p_2m)
-                   if calibrated else None),
+        "accept": result.accepted,
         "accept_p_2m": localizer.config.accept_p_2m,
         "hypotheses": [dict(h.to_dict(), error_m=h.pose.distance(truth) if truth is not None else None)
                        for h in result.hypotheses],
@@ -392,6 +402,7 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
                         "chosen": i == result.chosen}
                        for i, a in enumerate(result.aligned)],
         "place_search": place_verdict,
+        "window_search": window_verdict,
         "debug": debug_json,
         "files": files,
     }
@@ -399,10 +410,20 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
     verdict = ("OK" if result.ok else "DECLINED") + (f", error {err['position_m']:.2f} m / "
                                                       f"{err['heading_deg']:.1f} deg" if err else "")
     comp = tile(panels)
-    title = np.zeros((28, comp.shape[1], 3), np.uint8)
-    cv2.putText(title, f"{sample_id}: {verdict}; top-1 cell {result.cell} "
-                       f"(truth {true_cell}); p_2m {result.p_2m:.2f}, {len(result.hypotheses)} hypotheses",
-                (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, WHITE, 1, cv2.LINE_AA)
+    lines = [f"{sample_id}: {verdict}; top-1 cell {result.cell} (truth {true_cell}); p_2m {result.p_2m:.2f}, "
+             f"{len(result.hypotheses)} hypotheses"]
+    if window_verdict is not None and window_verdict["stage"] != "found":
+        lines.append(window_verdict["message"])
+    elif place_verdict is not None and place_verdict["stage"] != "found":
+        lines.append(f"place search lost the truth at: {place_verdict['stage']}")
+    title = np.zeros((28 + 22 * (len(lines) - 1), comp.shape[1], 3), np.uint8)
+    for i, text in enumerate(lines):
+        # the verdict is cut to the picture's width, about 6 px a character at this size (bundle.json has it whole)
+        width = max(20, comp.shape[1] // 7)
+        if i and len(text) > width:
+            text = text[:width - 3] + "..."
+        cv2.putText(title, text, (6, 20 + 22 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.55 if i == 0 else 0.45, WHITE, 1,
+                    cv2.LINE_AA)
     files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
     bundle["files"] = files
     atomic_write_text(out / "bundle.json", json.dumps(bundle, indent=2) + "\n")

@@ -90,3 +90,25 @@ def test_bc_localize_gives_eval_s_answer(noisy_town):
         assert (got.pose.x, got.pose.y, got.pose.yaw, got.p_2m) == (want.pose.x, want.pose.y, want.pose.yaw,
                                                                     want.p_2m), s.id
         assert got.accepted == want.accepted
+
+
+def test_localize_bundle_says_where_the_search_lost_the_truth(noisy_town, tmp_path):
+    """The bundle's window_search verdict: found for a right answer (its error the bundle's); for a pretend truth
+    200 m off, the same result is a coarse loss; the decision is the result's own (accepted)."""
+    from bevclassic.debug import write_bundle
+    from bevclassic.diagnosis import window_search_verdict
+    from bevclassic.geometry import Pose2D
+
+    ds = noisy_town
+    loc = Localizer(resolve("fast")[1])
+    s = ds.samples[0]
+    b = write_bundle(ds, s.id, loc, tmp_path / "b")
+    v = b["window_search"]
+    assert v["stage"] in ("found", "coarse", "fine") and v["message"]
+    if b["error"]["position_m"] <= 2.0:
+        assert v["stage"] == "found" and v["error_m"] == pytest.approx(b["error"]["position_m"])
+    r = loc.localize_sample(ds, s)
+    assert b["accept"] == r.accepted
+    _, grid = ds.load_window(s)
+    far = Pose2D(r.pose.x + 200.0 if r.pose.x + 200.0 < grid.window[2] else r.pose.x - 200.0, r.pose.y, r.pose.yaw)
+    assert window_search_verdict(r, far, grid)["stage"] == "coarse"
