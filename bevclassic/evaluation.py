@@ -244,6 +244,10 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
         chosen = getattr(loc.segmenter, "chosen", None)
         if callable(chosen):  # a segmenter that picks one per sample (``auto``) says which
             pred.extra["segmenter"] = chosen(sample)
+        if sample.pose is not None:  # where the search met and lost the truth, after the fact (the report's counts)
+            from .diagnosis import brief, window_search_verdict
+
+            pred.extra["diagnosis"] = brief(window_search_verdict(result, sample.pose, ds.grid(sample)))
         return pred
     except Exception as exc:  # noqa: BLE001 - one bad sample must become ok:false, not end the run
         last = traceback.extract_tb(exc.__traceback__)[-1] if exc.__traceback__ else None
@@ -945,6 +949,12 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
             key = str(p.extra.get("reason", "unknown")).split(":")[0]
             failures[key] = failures.get(key, 0) + 1
     metrics["failures"] = failures
+    from .diagnosis import tally
+
+    # where the misses were lost, over the lines that say (another tool's, or an older eval's, do not)
+    counts = tally(preds[i].extra.get("diagnosis") for i in ids if i in preds)
+    if counts["n"]:
+        metrics["diagnosis"] = counts
     if foreign:
         n = sum(1 for i in ids if i in preds and DIGEST_KEY not in preds[i].extra)
         if n:  # "Evaluation: preset `fast`" of lines fast did not write, said nowhere after the first call
@@ -989,6 +999,10 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
         rows.append(("p_2m ECE", ("-" if it["ece"] is None else f"{it['ece']:.3f}") + mark))
         rows.append(("p_2m >= 0.9", f"{pct(at['coverage'])} covered, {pct(at['precision'])} within 2 m"))
         rows.append(("sure and wrong", str(it["sure_and_wrong"])))
+    d = metrics.get("diagnosis")
+    if d and d["n"] > d["found"]:  # where the misses were lost (report.md has the fine stage's steps)
+        parts = [f"{d[k]} {k}" for k in ("coarse", "fine", "outside", "declined") if d[k]]
+        rows.append(("misses lost by", ", ".join(parts)))
     t = metrics.get("timing") or {}
     if t.get("mean_cpu_ms") is not None:
         rows.append(("CPU per query", f"{t['mean_cpu_ms']:.0f} ms"))

@@ -47,6 +47,31 @@ def number_text(v, unit="", nd: int = 2) -> str:
     return f"{v:.{nd}f}{unit}" if abs(v) < 1e9 else f"{v:.3g}{unit}"
 
 
+#: what each stage of a search verdict says, in the report's words (bevclassic.diagnosis.STAGES)
+_STAGE_TEXT = {"found": "found (within 2 m)", "outside": "the truth outside its search window",
+               "declined": "declined before the fine stage", "coarse": "lost by the coarse stage (the truth's cell "
+               "outside the chosen 3 x 3 block)", "fine": "lost by the fine stage inside the chosen block"}
+
+
+def _diagnosis_lines(d: Mapping) -> list[str]:
+    """Where the misses were lost: the search verdicts' counts (metrics.json ``diagnosis``)."""
+    from .diagnosis import FINE_LOSSES, STAGES
+
+    n = d["n"]
+    lines = ["## Where the misses were lost", "",
+             f"Of {n} samples with a verdict (each compares the run's answer with the truth after the fact; "
+             "`bevclassic localize DATASET --id ID` tells one sample's search loss from its score loss):", "",
+             "| stage | samples | share |", "|---|---|---|"]
+    for stage in STAGES:
+        lines.append(f"| {_STAGE_TEXT[stage]} | {d[stage]} | {pct(d[stage] / n)} |")
+        if stage == "fine":
+            for loss in FINE_LOSSES:
+                k = d["fine_losses"].get(loss, 0)
+                if k:
+                    lines.append(f"| - {loss} | {k} | {pct(k / n)} |")
+    return lines
+
+
 def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str,
                   pictures: Sequence[str] = ()) -> str:
     """The markdown text of report.md."""
@@ -106,6 +131,8 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
                      f"{pct(s['heading_recall_deg']['5'])} | {number_text(s['median_error_m'], ' m')} |")
     if o.get("integrity"):
         lines += ["", *_integrity_lines(metrics, pictures)]
+    if metrics.get("diagnosis"):
+        lines += ["", *_diagnosis_lines(metrics["diagnosis"])]
     t = metrics.get("timing") or {}
     if t:
         lines += ["", "## Time", "",

@@ -112,3 +112,25 @@ def test_localize_bundle_says_where_the_search_lost_the_truth(noisy_town, tmp_pa
     _, grid = ds.load_window(s)
     far = Pose2D(r.pose.x + 200.0 if r.pose.x + 200.0 < grid.window[2] else r.pose.x - 200.0, r.pose.y, r.pose.yaw)
     assert window_search_verdict(r, far, grid)["stage"] == "coarse"
+
+
+def test_eval_counts_where_the_misses_were_lost(noisy_town, tmp_path):
+    """Each prediction line carries its verdict's stage; metrics.json counts them, and the samples found are those
+    within 2 m; report.md has the table."""
+    import json
+
+    import bevclassic as bc
+    from bevclassic.dataset import read_predictions
+    from bevclassic.metrics import score_sample
+
+    ds = noisy_town
+    run = bc.evaluate(ds.root, tmp_path / "run", plots=False)
+    d = run.metrics["diagnosis"]
+    preds = read_predictions(tmp_path / "run" / "predictions.jsonl")
+    within = sum(score_sample(s, ds.grid(s), preds[s.id]).pose_error_m <= 2.0 for s in ds.samples)
+    assert d["n"] == len(ds.samples) and d["found"] == within
+    assert sum(d[k] for k in ("found", "outside", "declined", "coarse", "fine")) == d["n"]
+    assert all(p.extra["diagnosis"]["stage"] in ("found", "outside", "declined", "coarse", "fine")
+               for p in preds.values())
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["diagnosis"] == d
+    assert "## Where the misses were lost" in (tmp_path / "run" / "report.md").read_text()
