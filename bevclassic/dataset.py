@@ -1197,6 +1197,10 @@ def _probability(v, *, key, **where) -> float:
     return float(v)
 
 
+#: the keys of a prediction line the format defines; the others are kept in ``Prediction.extra``
+_FORMAT_KEYS = frozenset({"id", "cell", "pose", "score", "ok", "time_s", "p_2m", "hypotheses"})
+
+
 @dataclass(frozen=True)
 class Prediction:
     """One line of predictions.jsonl.
@@ -1236,7 +1240,9 @@ class Prediction:
         return d
 
     @classmethod
-    def from_dict(cls, d: Any, *, file=None, line=None) -> "Prediction":
+    def from_dict(cls, d: Any, *, file=None, line=None, extra: bool = True) -> "Prediction":
+        """Parse one line; with ``extra`` False the keys beyond the format's are not kept (see
+        :func:`read_predictions`)."""
         where = dict(file=file, line=line)
         if not isinstance(d, Mapping):
             raise InputError("each line must be a JSON object", **where)
@@ -1274,9 +1280,8 @@ class Prediction:
                 raise InputError("must be an object with 'pose' and 'p_2m'", key=key, **where)
             hypotheses.append(Hypothesis(Pose2D.from_dict(h["pose"], key=f"{key}.pose", **where),
                                          _probability(h.get("p_2m"), key=f"{key}.p_2m", **where)))
-        extra = {k: v for k, v in d.items()
-                 if k not in {"id", "cell", "pose", "score", "ok", "time_s", "p_2m", "hypotheses"}}
-        return cls(d["id"], cell, pose, float(score), ok, float(time_s), extra, p_2m, tuple(hypotheses),
+        others = {k: v for k, v in d.items() if k not in _FORMAT_KEYS} if extra else {}
+        return cls(d["id"], cell, pose, float(score), ok, float(time_s), others, p_2m, tuple(hypotheses),
                    (str(file), line) if file is not None else None)
 
 
@@ -1310,12 +1315,15 @@ def _repair_torn_tail(path: Path) -> None:
             f.truncate(cut)
 
 
-def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dict[str, Prediction]:
+def read_predictions(path: str | Path, *, repair_torn_tail: bool = False,
+                     extra: bool = True) -> dict[str, Prediction]:
     """Read predictions.jsonl into {id: Prediction}; an id on two lines is an error naming both.
 
     A run killed mid-write can leave a last line without its newline. With
     ``repair_torn_tail`` such a line is cut off (it is re-done on resume); anywhere else a
-    malformed line is an error naming the line.
+    malformed line is an error naming the line. With ``extra`` False each line keeps only the
+    format's keys, all that scoring reads: bevclassic's own lines also carry ``cell_scores`` and stage
+    timings, about 7 KB a line in memory against 1 KB without (0.7 GB for a run of 100,000 samples).
     """
     path = Path(path)
     if not path.is_file():
@@ -1325,7 +1333,7 @@ def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dic
     out: dict[str, Prediction] = {}
     lines: dict[str, int] = {}
     for line, obj in read_jsonl(path):
-        p = Prediction.from_dict(obj, file=path, line=line)
+        p = Prediction.from_dict(obj, file=path, line=line, extra=extra)
         if p.id in lines:
             raise InputError(f"duplicate id {p.id!r}: also on line {lines[p.id]} (two runs wrote into one "
                              f"folder?)", file=path, line=line, key="id")
@@ -1341,7 +1349,9 @@ DIGEST_KEY = "sample_digest"
 class PredictionWriter:
     """Append predictions one line at a time, flushed and synced, so a killed run loses
     at most the line being written (which :func:`read_predictions` repairs). ``digests``
-    ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`."""
+    ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`. ``done`` holds the
+    lines already in the file and those written since, without their keys beyond the format's (a resumed run
+    of many samples held each line's ``cell_scores`` and timings a second time)."""
 
     def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None,
                  guard: Callable[[], None] | None = None):
@@ -1349,7 +1359,7 @@ class PredictionWriter:
         self.digests = digests or {}
         self.guard = guard  # called before each line: raises when this writer may no longer write (a lost lock)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True)
+        self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True, extra=False)
                                             if self.path.exists() else {})
         self._f = open(self.path, "a", encoding="utf-8")
 
@@ -1364,7 +1374,7 @@ class PredictionWriter:
             os.fsync(self._f.fileno())
         except OSError as e:
             raise self._named(e) from None
-        self.done[pred.id] = pred
+        self.done[pred.id] = replace(pred, extra={})
 
     def _named(self, e: OSError) -> OSError:
         """``e`` naming this file (a full disk said only "No space left on device")."""

@@ -331,7 +331,7 @@ def score_files(dataset_dir: str | Path, predictions_path: str | Path, *,
                 ids: Iterable[str] | None = None) -> dict:
     """Re-score a run from its files: ``bevclassic``-independent inputs only."""
     ds = Dataset(dataset_dir)
-    preds = read_predictions(predictions_path)
+    preds = read_predictions(predictions_path, extra=False)  # the format's keys: 1 KB a line, not 7
     if not preds and len(ds):  # an empty (or truncated to nothing) file would score as all misses
         raise InputError(f"holds no prediction line: all {len(ds)} samples would score as misses",
                          file=predictions_path)

@@ -1,0 +1,65 @@
+"""Session 22's probe (eval/results/probe22_notes.md): each test is one defect a demanding user
+met, asserting what they now see (the message naming the file and key, the right number, memory that
+stays small)."""
+from __future__ import annotations
+
+import json
+import random
+import tracemalloc
+from pathlib import Path
+
+import pytest
+
+
+def _bevclassic_lines(n: int, seed: int = 0) -> list[dict]:
+    """Prediction lines as eval writes them: the format's keys, a 10 x 10 ``cell_scores`` and stage timings."""
+    rng = random.Random(seed)
+    lines = []
+    for i in range(n):
+        lines.append({"id": f"s{i:05d}", "cell": [rng.randrange(10), rng.randrange(10)],
+                      "pose": {"x": rng.uniform(0, 500), "y": rng.uniform(0, 500), "yaw": rng.uniform(-3, 3)},
+                      "score": round(rng.random(), 5), "ok": True, "time_s": round(rng.random(), 4),
+                      "p_2m": round(rng.random(), 4), "confidence": round(rng.random(), 5), "frames": 1,
+                      "cpu_s": round(rng.random(), 5),
+                      "stage_s": {k: round(rng.random(), 5) for k in ("segment", "fuse", "prepare", "retrieve",
+                                                                       "align", "integrity", "total")},
+                      "cell_scores": [[round(rng.uniform(-0.3, 0.9), 4) for _ in range(10)] for _ in range(10)],
+                      "sample_digest": f"{rng.getrandbits(64):016x}"})
+    return lines
+
+
+def _bytes_per_line(make, n: int) -> float:
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        kept = make()
+        after = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert kept
+    return (after - before) / n
+
+
+# --- scale: a resumed run and a re-score held every line's cell_scores -----------------------------------
+def test_a_resumed_writer_and_a_rescore_keep_only_the_format_keys_of_each_line(tmp_path):
+    from bevclassic.dataset import PredictionWriter, read_predictions
+
+    n = 1500
+    path = tmp_path / "predictions.jsonl"
+    lines = _bevclassic_lines(n)
+    path.write_text("".join(json.dumps(x, separators=(",", ":")) + "\n" for x in lines))
+    # PredictionWriter.done held each line whole, a second copy of the run beside eval's own: about 7 KB a
+    # line (0.7 GB per 100,000 samples); the writer needs only which ids are done
+    def resumed():
+        with PredictionWriter(path) as w:
+            return w.done
+
+    per_line = _bytes_per_line(resumed, n)
+    assert per_line < 2500, per_line
+    w = PredictionWriter(path)
+    assert set(w.done) == {x["id"] for x in lines} and w.done["s00007"].extra == {}
+    assert w.done["s00007"].pose.x == lines[7]["pose"]["x"] and w.done["s00007"].p_2m == lines[7]["p_2m"]
+    w.close()
+    light = read_predictions(path, extra=False)["s00003"]
+    assert light.cell == tuple(lines[3]["cell"]) and light.extra == {}
+    assert read_predictions(path)["s00003"].extra["cell_scores"] == lines[3]["cell_scores"]  # the default keeps all
