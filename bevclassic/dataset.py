@@ -832,7 +832,8 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     :func:`bevclassic.registry.query_resolutions`); errors are collected, not stopped at.
     ``summary["warnings"]`` lists what the format allows but is likely a mistake (a true
     pose outside the sample's search window), each naming file, line and key.
-    An error of a map is reported once, with the number of samples that use the map.
+    An error of a map is reported once, with the number of samples that use the map (so is a grid the map's
+    bounds cannot be cut into, with the number of samples that search the whole map).
     """
     errors: list[str] = []
     warnings: list[str] = []
@@ -848,6 +849,7 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
         warnings.append(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     maps: dict[str, MapFrame] = {}
     bad_maps: dict[str, list] = {}  # map -> [error, samples using it]
+    bad_bounds: dict[str, list] = {}  # map -> [its bounds' grid error, samples without a window on it]
     present = {k: 0 for k in ("window", "pose", "query", "history", "context", "sensors", "query_valid")}
     for s in ds.samples:
         for k in present:
@@ -863,8 +865,16 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 except (DatasetError, InputError) as e:
                     bad_maps[s.map] = [e, 1]
                     continue
-            grid = ds.grid(s)  # the window inside the map, and cut into cells the header allows
-            if s.pose is not None and not grid.contains((s.pose.x, s.pose.y)):
+            try:
+                grid = ds.grid(s)  # the window inside the map, and cut into cells the header allows
+            except DatasetError as e:
+                if s.window is not None:
+                    raise
+                # a map's own bounds that the header cannot cut fail every sample without a window alike:
+                # one error for the map (20,000 samples gave 20,000 copies of it)
+                bad_bounds.setdefault(s.map, [e, 0])[1] += 1
+                grid = None
+            if grid is not None and s.pose is not None and not grid.contains((s.pose.x, s.pose.y)):
                 # the format does not forbid it (only a window outside its map is an error), so a
                 # warning: the localizer searches the window only, the sample can only score a miss
                 what = "window" if s.window is not None else "map's bounds (the sample has no window)"
@@ -916,6 +926,9 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
             errors.append(str(e))
     for m, (e, n) in bad_maps.items():
         errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
+    for m, (e, n) in bad_bounds.items():
+        errors.append(f"{e} (map {m!r}: {n} sample{'s have' if n != 1 else ' has'} no window and search{'' if n != 1 else 'es'} "
+                      f"it whole)")
     summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
                "classes": list(ds.classes),
                # a header with cell_m cuts each window into cells of that edge: no grid_cells then

@@ -63,3 +63,26 @@ def test_a_resumed_writer_and_a_rescore_keep_only_the_format_keys_of_each_line(t
     light = read_predictions(path, extra=False)["s00003"]
     assert light.cell == tuple(lines[3]["cell"]) and light.extra == {}
     assert read_predictions(path)["s00003"].extra["cell_scores"] == lines[3]["cell_scores"]  # the default keeps all
+
+
+# --- validate: one error of a map's bounds, not one per sample -------------------------------------------
+def test_validate_names_a_map_whose_bounds_cell_m_cannot_cut_once(tmp_path):
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=22, samples=4)
+    head = json.loads((d / "dataset.json").read_text())
+    head.pop("grid_cells")
+    head["cell_m"] = 300.0  # the 1000 m town is no whole number of 300 m cells
+    (d / "dataset.json").write_text(json.dumps(head))
+    samples = [json.loads(x) for x in (d / "samples.jsonl").read_text().splitlines()]
+    for s in samples[1:]:
+        s.pop("window")  # these search the whole map
+    samples[0]["window"] = [0.0, 0.0, 300.0, 600.0]
+    (d / "samples.jsonl").write_text("".join(json.dumps(s) + "\n" for s in samples))
+    _, errors, _ = validate_dataset(d, deep=False)
+    # the same error was listed once per sample without a window (20,000 copies for 20,000 samples)
+    assert len(errors) == 1, errors
+    assert "town.json, key 'bounds'" in errors[0] and "not a whole multiple of cell_m 300 m" in errors[0]
+    assert "3 samples have no window and search it whole" in errors[0]
