@@ -927,8 +927,8 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     for m, (e, n) in bad_maps.items():
         errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
     for m, (e, n) in bad_bounds.items():
-        errors.append(f"{e} (map {m!r}: {n} sample{'s have' if n != 1 else ' has'} no window and search{'' if n != 1 else 'es'} "
-                      f"it whole)")
+        have, search = ("s have", "search") if n != 1 else (" has", "searches")
+        errors.append(f"{e} (map {m!r}: {n} sample{have} no window and {search} it whole)")
     summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
                "classes": list(ds.classes),
                # a header with cell_m cuts each window into cells of that edge: no grid_cells then
