@@ -16,6 +16,9 @@ its local loop).
 * A worker that dies mid-run loses nothing that was written: the scheduler re-runs its
   tasks on the others (Dask's own rescheduling; ``retries`` also re-runs a task that
   raised outside the per-sample error handling).
+* A cluster left with no worker at all for ``connect_timeout_s`` (30 s) stops the run with that said
+  (Dask would wait for one forever), as does a client that lost its scheduler; either way the written
+  lines are kept and the same command resumes.
 * Every worker must see the dataset at the same absolute path (a shared file system);
   this is checked on every worker before any task is sent.
 
@@ -27,7 +30,9 @@ from __future__ import annotations
 import json
 import re
 import threading
+import time
 import uuid
+from concurrent.futures import CancelledError
 from typing import Callable, Sequence
 
 from .errors import BevError, ConfigError, MissingExtraError
@@ -124,6 +129,44 @@ def _can_open(root: str, allow_outside: bool = False) -> str:
         return f"{type(exc).__name__}: {exc}"
 
 
+def _workers_now(client) -> int | None:
+    """How many workers the scheduler has now (None when it cannot be asked: a lost scheduler, whose
+    cancelled tasks say so themselves)."""
+    try:
+        return len(client.scheduler_info()["workers"])
+    except Exception:  # noqa: BLE001 - any failure to ask is "cannot tell", not "none"
+        return None
+
+
+def _as_completed_while_workers(distributed, client, futures, address: str, wait_s: float,
+                                progress: Callable[[], str], *, poll_s: float = 0.1, check_every_s: float = 2.0):
+    """``distributed.as_completed(futures)``, but a cluster left with no worker for ``wait_s`` raises
+    BevError: Dask keeps such tasks waiting for a worker forever, so a run whose workers all died
+    (killed, pre-empted, their job's time up) hung without a word."""
+    ac = distributed.as_completed(futures, loop=client.loop)
+    last_check = time.monotonic()
+    none_since = None
+    while not ac.is_empty():
+        batch = ac.next_batch(block=False)
+        if batch:
+            none_since = None
+            yield from batch
+            continue
+        time.sleep(poll_s)
+        now = time.monotonic()
+        if now - last_check < check_every_s:
+            continue
+        last_check = now
+        if _workers_now(client) != 0:
+            none_since = None
+            continue
+        none_since = now if none_since is None else none_since
+        if now - none_since >= wait_s:
+            raise BevError(f"the Dask cluster at {address} has had no worker for {now - none_since:.0f} s, so "
+                           f"nothing is running ({progress()}); finished samples are kept in predictions.jsonl: "
+                           f"start workers (dask worker {address}) and re-run to resume")
+
+
 def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
                 on_result: Callable | None = None, *, retries: int = 2, allow_outside: bool = False,
                 connect_timeout_s: float = 30.0) -> None:
@@ -199,17 +242,30 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
                                  retries=retries,
                                  key=f"bevclassic-localize-{chunk[0]}-{uuid.uuid4().hex[:12]}")
                    for chunk in chunk_ids(list(ids), n_workers)]
-        for fut in distributed.as_completed(futures, loop=client.loop):
+        finished = 0
+
+        def progress() -> str:
+            return f"{finished} of the {len(ids)} samples this run localizes written"
+
+        for fut in _as_completed_while_workers(distributed, client, futures, address, connect_timeout_s, progress):
             try:
                 preds = fut.result()
             except distributed.KilledWorker as exc:
                 raise BevError(f"Dask gave up on a task after its workers died repeatedly ({exc}); finished "
                                f"samples are kept in predictions.jsonl, re-run to resume") from None
+            except CancelledError as exc:  # the client lost its scheduler: every task left is cancelled
+                said = " ".join(str(exc).split())
+                lost = "scheduler-connection-lost" in said
+                raise BevError((f"lost the connection to the Dask scheduler at {address} mid-run" if lost else
+                                "a Dask task was cancelled by someone else than this run") +
+                               f" ({said[:300]}); {progress()}; finished samples are kept in predictions.jsonl, "
+                               f"re-run to resume") from None
             except Exception as exc:  # noqa: BLE001 - a task that failed outside the per-sample handling
                 raise BevError(f"a Dask task failed after {retries} retries ({type(exc).__name__}: {exc}); "
                                f"finished samples are kept in predictions.jsonl, re-run to resume") from None
             for pred in preds:
                 writer.write(pred)
+                finished += 1
                 if on_result:
                     on_result(pred)
             fut.release()

@@ -86,3 +86,98 @@ def test_validate_names_a_map_whose_bounds_cell_m_cannot_cut_once(tmp_path):
     assert len(errors) == 1, errors
     assert "town.json, key 'bounds'" in errors[0] and "not a whole multiple of cell_m 300 m" in errors[0]
     assert "3 samples have no window and search it whole" in errors[0]
+
+
+# --- eval --scheduler: a cluster that lost every worker, or its scheduler ------------------------------
+def _dask_cluster(tmp: Path, workers: int = 1):
+    """A scheduler and ``workers`` single-thread workers (no nanny) on 127.0.0.1: (address, processes, logs)."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from distributed import Client
+
+    def free_port() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    exe = Path(sys.executable).with_name("dask")
+    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "dask"]
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs, logs = {}, []
+
+    def start(name, args):
+        logs.append(open(tmp / f"{name}.log", "wb"))
+        procs[name] = subprocess.Popen(cli + args, env=env, stdout=logs[-1], stderr=subprocess.STDOUT)
+
+    start("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"])
+    for i in range(workers):
+        start(f"w{i}", ["worker", address, "--nthreads", "1", "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"])
+    with Client(address, timeout="60s", set_as_default=False) as c:
+        c.wait_for_workers(workers, timeout=90)
+    return address, procs, logs
+
+
+def _stop(procs, logs):
+    for p in procs.values():
+        if p.poll() is None:
+            p.kill()
+    for p in procs.values():
+        p.wait(30)
+    for f in logs:
+        f.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kill", ["worker", "scheduler"])
+def test_a_dask_run_whose_workers_or_scheduler_are_gone_stops_saying_so(tmp_path, kill):
+    pytest.importorskip("distributed", reason="the dist extra (dask[distributed]) is not installed")
+    import threading
+
+    from bevclassic.dataset import PredictionWriter
+    from bevclassic.dist import run_on_dask
+    from bevclassic.errors import BevError
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    ds = tmp_path / "ds"
+    write_dataset(ds, seed=22, samples=8, level="clean", town_size_m=600.0, query_m=60.0)
+    ids = [json.loads(x)["id"] for x in (ds / "samples.jsonl").read_text().splitlines()]
+    address, procs, logs = _dask_cluster(tmp_path)
+    victim = procs["w0" if kill == "worker" else "scheduler"]
+    outcome: dict = {}
+
+    def first_line(_pred):
+        if victim.poll() is None:
+            victim.kill()  # mid-run: the other tasks are queued or running
+
+    def run():
+        try:
+            with PredictionWriter(tmp_path / "predictions.jsonl") as w:
+                run_on_dask(address, str(ds), resolve("fast")[1], ids, w, first_line, connect_timeout_s=3)
+        except BaseException as e:  # noqa: BLE001 - looked at in the test thread
+            outcome["error"] = e
+
+    try:
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        t.join(120)
+        # a cluster without workers kept the tasks waiting for one forever: the run hung without a word
+        assert not t.is_alive(), "the run did not stop"
+    finally:
+        _stop(procs, logs)
+    err = outcome.get("error")
+    assert isinstance(err, BevError), err
+    written = len((tmp_path / "predictions.jsonl").read_text().splitlines())
+    assert 1 <= written < len(ids)
+    if kill == "worker":
+        assert f"the Dask cluster at {address} has had no worker for" in str(err)
+    else:  # was "a Dask task failed after 2 retries (FutureCancelledError: ...)": no task had failed
+        assert f"lost the connection to the Dask scheduler at {address} mid-run" in str(err)
+    assert f"{written} of the 8 samples this run localizes written" in str(err)
+    assert "re-run to resume" in str(err)
