@@ -798,8 +798,8 @@ class Dataset:
         no finer than a map pixel, whole multiples of ``cell_m``); the class bits of the
         first map (when at most ``PREFLIGHT_MAP_PX``) and of the first query (fewer classes
         declared than the rasters use); every map's resolution and every query's size against
-        ``query_resolutions_m`` (PNG headers only). Cheap: no query is decoded but the first, and no map is
-        kept in memory. ``samples`` (default: all) are the ones about to be localized.
+        ``query_resolutions_m`` (PNG headers only). Cheap: no query is decoded but the first, and no map is kept in memory.
+        ``samples`` (default: all) are the ones about to be localized.
         """
         path = self.root / "samples.jsonl"
         if not self.samples:
