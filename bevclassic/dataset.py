@@ -730,33 +730,13 @@ class Dataset:
         # every sample decodes the whole map: a map above the raster limit is a dataset-wide error
         check_raster_size((h, w), len(self.classes) + 1, 1.0, what=f"bitmask {png}", file=png)
 
-    def check_map(self, map_rel: str, *, sample: Sample | None = None, decode: bool = False,
-                  resolutions_m: Sequence[float] = ()) -> MapFrame:
-        """Sidecar and PNG header of one map (and, with ``decode``, its pixels' class bits); with
-        ``resolutions_m`` (the retriever's, :func:`bevclassic.registry.query_resolutions`) also that its
-        pixels can be block-averaged to each of them, as the retriever does to the map."""
+    def check_map(self, map_rel: str, *, sample: Sample | None = None, decode: bool = False) -> MapFrame:
+        """Sidecar and PNG header of one map (and, with ``decode``, its pixels' class bits)."""
         frame = self.map_frame(map_rel, sample=sample)
         self._check_map_header(map_rel, frame)
-        self._check_map_resolution(map_rel, frame, resolutions_m)
         if decode:
             self.load_map(map_rel, sample=sample)
         return frame
-
-    def _check_map_resolution(self, map_rel: str, frame: MapFrame, resolutions_m: Sequence[float]) -> None:
-        """Each of ``resolutions_m`` coarser than the map's pixels is a whole number of them (a map at 0.3 m/px
-        was "valid", then every sample of eval an error row, "retrieval resolution: 4.0 m/px is not a whole
-        multiple of 0.3 m/px", naming no file). A resolution finer than the map's is left to the retriever."""
-        res = frame.resolution
-        odd = [r for r in sorted(resolutions_m, reverse=True)
-               if r / res > 1 + 1e-6 and abs(r / res - round(r / res)) > 1e-6]
-        if odd:
-            fits = [f"{m:g}" for m in (0.1, 0.2, 0.25, 0.5, 1.0)
-                    if all(abs(r / m - round(r / m)) <= 1e-6 for r in resolutions_m if r / m > 1 + 1e-6)]
-            raise DatasetError(f"{map_rel} is at {res:g} m/px; the localizer's retriever block-averages the map to "
-                               f"{odd[0]:g} m pixels, which are no whole number of its pixels: each retriever "
-                               f"resolution must be a whole multiple of the map's (maps at {', '.join(fits)} m/px "
-                               f"fit this one; re-render the map, or set the retriever's resolutions)",
-                               file=self.path(map_rel).with_suffix(".json"), key="resolution_m")
 
     def check_query_shape(self, sample: Sample, resolutions_m: Sequence[float] = ()) -> None:
         """The query PNG (header only) can be block-averaged to each of ``resolutions_m``
@@ -797,8 +777,8 @@ class Dataset:
         single channel, the raster limit); every sample's grid (window inside the map, cells
         no finer than a map pixel, whole multiples of ``cell_m``); the class bits of the
         first map (when at most ``PREFLIGHT_MAP_PX``) and of the first query (fewer classes
-        declared than the rasters use); every map's resolution and every query's size against
-        ``query_resolutions_m`` (PNG headers only). Cheap: no query is decoded but the first, and no map is kept in memory.
+        declared than the rasters use); every query's size against ``query_resolutions_m`` (PNG headers
+        only). Cheap: no query is decoded but the first, and no map is kept in memory.
         ``samples`` (default: all) are the ones about to be localized.
         """
         path = self.root / "samples.jsonl"
@@ -808,7 +788,7 @@ class Dataset:
         first_map = True
         for s in samples:
             if s.map not in self._frames:
-                frame = self.check_map(s.map, sample=s, resolutions_m=query_resolutions_m)
+                frame = self.check_map(s.map, sample=s)
                 if first_map and frame.shape[0] * frame.shape[1] <= PREFLIGHT_MAP_PX:
                     read_bitmask_png(self.root / s.map, len(self.classes))  # decoded, checked, dropped
                 first_map = False
@@ -881,7 +861,7 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
         try:
             if s.map not in maps:
                 try:
-                    maps[s.map] = ds.check_map(s.map, sample=s, decode=deep, resolutions_m=query_resolutions_m)
+                    maps[s.map] = ds.check_map(s.map, sample=s, decode=deep)
                 except (DatasetError, InputError) as e:
                     bad_maps[s.map] = [e, 1]
                     continue

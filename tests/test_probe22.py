@@ -181,34 +181,3 @@ def test_a_dask_run_whose_workers_or_scheduler_are_gone_stops_saying_so(tmp_path
         assert f"lost the connection to the Dask scheduler at {address} mid-run" in str(err)
     assert f"{written} of the 8 samples this run localizes written" in str(err)
     assert "re-run to resume" in str(err)
-
-
-# --- a map whose pixels the retriever cannot block-average ----------------------------------------------
-def test_a_map_at_a_resolution_the_retriever_cannot_use_is_refused_before_any_work(tmp_path):
-    import cv2
-
-    import bevclassic as bc
-    from bevclassic.dataset import validate_dataset
-    from bevclassic.errors import DatasetError
-    from bevclassic.presets import resolve
-    from bevclassic.registry import query_resolutions
-    from bevclassic.synth import write_dataset
-
-    d = tmp_path / "d"
-    write_dataset(d, seed=22, samples=2, town_size_m=600.0)
-    side = json.loads((d / "maps" / "town.json").read_text())
-    png = cv2.imread(str(d / "maps" / "town.png"), cv2.IMREAD_UNCHANGED)
-    # the same 600 m town at 0.3 m/px (2000 x 2000 px): a resolution another tool may well use
-    cv2.imwrite(str(d / "maps" / "town.png"), cv2.resize(png, (2000, 2000), interpolation=cv2.INTER_NEAREST))
-    side["resolution_m"] = 0.3
-    (d / "maps" / "town.json").write_text(json.dumps(side))
-    # validate said "valid"; eval localized every sample into an error row, "retrieval resolution: 4.0 m/px
-    # is not a whole multiple of 0.3 m/px", which named no file, and scored the run 0 %
-    _, errors, _ = validate_dataset(d, query_resolutions_m=query_resolutions(resolve("fast")[1]))
-    assert len(errors) == 1 and "town.json, key 'resolution_m'" in errors[0], errors
-    assert "0.3 m/px" in errors[0] and "block-averages the map to 4 m pixels" in errors[0]
-    assert "maps at 0.1, 0.2, 0.25, 0.5, 1 m/px fit this one" in errors[0]
-    with pytest.raises(DatasetError, match=r"town.json, key 'resolution_m': maps/town.png is at 0.3 m/px"):
-        bc.evaluate(d, tmp_path / "run", plots=False)
-    assert not (tmp_path / "run" / "predictions.jsonl").exists()
-    assert validate_dataset(d)[1] == []  # without a retriever's resolutions there is nothing to refuse
