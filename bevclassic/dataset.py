@@ -832,7 +832,8 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     :func:`bevclassic.registry.query_resolutions`); errors are collected, not stopped at.
     ``summary["warnings"]`` lists what the format allows but is likely a mistake (a true
     pose outside the sample's search window), each naming file, line and key.
-    An error of a map is reported once, with the number of samples that use the map.
+    An error of a map is reported once, with the number of samples that use the map (so is a grid the map's
+    bounds cannot be cut into, with the number of samples that search the whole map).
     """
     errors: list[str] = []
     warnings: list[str] = []
@@ -848,6 +849,7 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
         warnings.append(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
     maps: dict[str, MapFrame] = {}
     bad_maps: dict[str, list] = {}  # map -> [error, samples using it]
+    bad_bounds: dict[str, list] = {}  # map -> [its bounds' grid error, samples without a window on it]
     present = {k: 0 for k in ("window", "pose", "query", "history", "context", "sensors", "query_valid")}
     for s in ds.samples:
         for k in present:
@@ -863,8 +865,16 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 except (DatasetError, InputError) as e:
                     bad_maps[s.map] = [e, 1]
                     continue
-            grid = ds.grid(s)  # the window inside the map, and cut into cells the header allows
-            if s.pose is not None and not grid.contains((s.pose.x, s.pose.y)):
+            try:
+                grid = ds.grid(s)  # the window inside the map, and cut into cells the header allows
+            except DatasetError as e:
+                if s.window is not None:
+                    raise
+                # a map's own bounds that the header cannot cut fail every sample without a window alike:
+                # one error for the map (20,000 samples gave 20,000 copies of it)
+                bad_bounds.setdefault(s.map, [e, 0])[1] += 1
+                grid = None
+            if grid is not None and s.pose is not None and not grid.contains((s.pose.x, s.pose.y)):
                 # the format does not forbid it (only a window outside its map is an error), so a
                 # warning: the localizer searches the window only, the sample can only score a miss
                 what = "window" if s.window is not None else "map's bounds (the sample has no window)"
@@ -916,6 +926,9 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
             errors.append(str(e))
     for m, (e, n) in bad_maps.items():
         errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
+    for m, (e, n) in bad_bounds.items():
+        have, search = ("s have", "search") if n != 1 else (" has", "searches")
+        errors.append(f"{e} (map {m!r}: {n} sample{have} no window and {search} it whole)")
     summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
                "classes": list(ds.classes),
                # a header with cell_m cuts each window into cells of that edge: no grid_cells then
@@ -1197,6 +1210,10 @@ def _probability(v, *, key, **where) -> float:
     return float(v)
 
 
+#: the keys of a prediction line the format defines; the others are kept in ``Prediction.extra``
+_FORMAT_KEYS = frozenset({"id", "cell", "pose", "score", "ok", "time_s", "p_2m", "hypotheses"})
+
+
 @dataclass(frozen=True)
 class Prediction:
     """One line of predictions.jsonl.
@@ -1236,7 +1253,9 @@ class Prediction:
         return d
 
     @classmethod
-    def from_dict(cls, d: Any, *, file=None, line=None) -> "Prediction":
+    def from_dict(cls, d: Any, *, file=None, line=None, extra: bool = True) -> "Prediction":
+        """Parse one line; with ``extra`` False the keys beyond the format's are not kept (see
+        :func:`read_predictions`)."""
         where = dict(file=file, line=line)
         if not isinstance(d, Mapping):
             raise InputError("each line must be a JSON object", **where)
@@ -1274,9 +1293,8 @@ class Prediction:
                 raise InputError("must be an object with 'pose' and 'p_2m'", key=key, **where)
             hypotheses.append(Hypothesis(Pose2D.from_dict(h["pose"], key=f"{key}.pose", **where),
                                          _probability(h.get("p_2m"), key=f"{key}.p_2m", **where)))
-        extra = {k: v for k, v in d.items()
-                 if k not in {"id", "cell", "pose", "score", "ok", "time_s", "p_2m", "hypotheses"}}
-        return cls(d["id"], cell, pose, float(score), ok, float(time_s), extra, p_2m, tuple(hypotheses),
+        others = {k: v for k, v in d.items() if k not in _FORMAT_KEYS} if extra else {}
+        return cls(d["id"], cell, pose, float(score), ok, float(time_s), others, p_2m, tuple(hypotheses),
                    (str(file), line) if file is not None else None)
 
 
@@ -1310,12 +1328,15 @@ def _repair_torn_tail(path: Path) -> None:
             f.truncate(cut)
 
 
-def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dict[str, Prediction]:
+def read_predictions(path: str | Path, *, repair_torn_tail: bool = False,
+                     extra: bool = True) -> dict[str, Prediction]:
     """Read predictions.jsonl into {id: Prediction}; an id on two lines is an error naming both.
 
     A run killed mid-write can leave a last line without its newline. With
     ``repair_torn_tail`` such a line is cut off (it is re-done on resume); anywhere else a
-    malformed line is an error naming the line.
+    malformed line is an error naming the line. With ``extra`` False each line keeps only the
+    format's keys, all that scoring reads: bevclassic's own lines also carry ``cell_scores`` and stage
+    timings, about 7 KB a line in memory against 1 KB without (0.7 GB for a run of 100,000 samples).
     """
     path = Path(path)
     if not path.is_file():
@@ -1325,7 +1346,7 @@ def read_predictions(path: str | Path, *, repair_torn_tail: bool = False) -> dic
     out: dict[str, Prediction] = {}
     lines: dict[str, int] = {}
     for line, obj in read_jsonl(path):
-        p = Prediction.from_dict(obj, file=path, line=line)
+        p = Prediction.from_dict(obj, file=path, line=line, extra=extra)
         if p.id in lines:
             raise InputError(f"duplicate id {p.id!r}: also on line {lines[p.id]} (two runs wrote into one "
                              f"folder?)", file=path, line=line, key="id")
@@ -1341,7 +1362,9 @@ DIGEST_KEY = "sample_digest"
 class PredictionWriter:
     """Append predictions one line at a time, flushed and synced, so a killed run loses
     at most the line being written (which :func:`read_predictions` repairs). ``digests``
-    ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`."""
+    ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`. ``done`` holds the
+    lines already in the file and those written since, without their keys beyond the format's (a resumed run
+    of many samples held each line's ``cell_scores`` and timings a second time)."""
 
     def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None,
                  guard: Callable[[], None] | None = None):
@@ -1349,7 +1372,7 @@ class PredictionWriter:
         self.digests = digests or {}
         self.guard = guard  # called before each line: raises when this writer may no longer write (a lost lock)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True)
+        self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True, extra=False)
                                             if self.path.exists() else {})
         self._f = open(self.path, "a", encoding="utf-8")
 
@@ -1364,7 +1387,7 @@ class PredictionWriter:
             os.fsync(self._f.fileno())
         except OSError as e:
             raise self._named(e) from None
-        self.done[pred.id] = pred
+        self.done[pred.id] = replace(pred, extra={})
 
     def _named(self, e: OSError) -> OSError:
         """``e`` naming this file (a full disk said only "No space left on device")."""
