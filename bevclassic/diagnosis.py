@@ -58,16 +58,6 @@ def pose_errors(pose: Pose2D, truth: Pose2D) -> dict:
             "yaw_err": float(dyaw), "flipped": bool(dyaw > 150.0)}
 
 
-def _state_pose(state) -> Pose2D:
-    yaw_deg, xy = state[0], state[1]
-    return Pose2D(float(xy[0]), float(xy[1]), math.radians(float(yaw_deg)))
-
-
-def _last_states(debug: dict) -> list:
-    levels = [k for k in debug if k.startswith("level") and k.endswith("_states") and k[5:-7].isdigit()]
-    return debug[max(levels, key=lambda k: int(k[5:-7]))] if levels else []
-
-
 def seeds_hold(candidate, truth: Pose2D, aligner_config) -> bool:
     """Whether a heading the candidate seeds the fine stage with (its pose's, its alternatives',
     their reverses with ``seed_flip``) lies within the aligner's swept span of the true heading."""
@@ -94,13 +84,14 @@ def fine_loss(result, truth: Pose2D, aligner_config=None) -> str:
         return "reselect"
     if aligner_config is not None and not seeds_hold(r0.candidate, truth, aligner_config):
         return "seed_heading"
+    from .alignment.correlation import level_states
+
     debug = r0.alignment.debug or {}
-    level0 = debug.get("level0_states")
-    if level0 is not None:
-        near = [pose_errors(_state_pose(s), truth) for s in level0]
+    if "level0_states" in debug:  # an aligner that records its levels (the correlation aligner)
+        near = [pose_errors(pose, truth) for pose, _, _ in level_states(debug, 0)]
         if not any(e["err"] <= BASIN_M and e["yaw_err"] <= BASIN_DEG for e in near):
             return "level0"
-        last = [pose_errors(_state_pose(s), truth) for s in _last_states(debug)]
+        last = [pose_errors(pose, truth) for pose, _, _ in level_states(debug)]
         if not any(e["err"] <= FOUND_M and e["yaw_err"] <= 3.0 for e in last):
             return "pruned"
     return "final_pick"
@@ -112,20 +103,20 @@ def truth_probe(aligned, truth: Pose2D, query, window, grid: SearchGrid, aligner
     or the seed margin kept the coarse basin), "score" when the answer does (no search setting keeps the
     truth). The correlation aligner only (its score is what chose the answer); None for another aligner,
     an alignment without a pose or level states, or a truth outside the candidate's search region."""
-    from .alignment.correlation import CorrelationAligner, last_level_peak_near
+    from .alignment.correlation import CorrelationAligner, last_level_peak_near, level_states
 
     if not isinstance(aligner, CorrelationAligner) or aligned is None or aligned.alignment.pose is None:
         return None
-    last = _last_states(aligned.alignment.debug or {})
+    last = level_states(aligned.alignment.debug)
     if not last or len(aligner.config.resolutions) < 2:
         return None
     pose = aligned.alignment.pose
-    answer = min(last, key=lambda st: math.hypot(st[1][0] - pose.x, st[1][1] - pose.y))
+    answer = min(last, key=lambda st: st[0].distance(pose))
     try:
         peak = last_level_peak_near(query, window, grid, aligned.candidate, truth, aligner.config)
     except ValueError:  # the truth lies outside the candidate's search region
         return None
-    truth_score, answer_score = float(peak.score), float(answer[2])
+    truth_score, answer_score = float(peak.score), float(answer[1])
     return {"truth_score": truth_score, "answer_score": answer_score,
             "truth_refined_err_m": pose_errors(peak.pose, truth)["err"],
             "kind": "search" if truth_score > answer_score else "score"}

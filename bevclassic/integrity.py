@@ -274,14 +274,10 @@ def _rival_features(result, window, pose: Pose2D, prep, local_peak: float) -> tu
 
 def _final_states(alignment) -> list[tuple[Pose2D, float]]:
     """The refined hypotheses of an alignment at its last level (pose, score), best first."""
+    from .alignment.correlation import level_states
+
     dbg = alignment.debug or {}
-    keys = sorted((k for k in dbg if k.startswith("level") and k.endswith("_states")),
-                  key=lambda k: int(k[5:-7]))
-    out = []
-    if keys:
-        for yaw_deg, xy, score, *_ in dbg[keys[-1]]:
-            out.append((Pose2D(float(xy[0]), float(xy[1]), wrap_angle(math.radians(float(yaw_deg)))),
-                        float(score)))
+    out = [(pose, score) for pose, score, _ in level_states(dbg)]
     for alt in dbg.get("alternatives") or ():
         out.append((alt[0], float(alt[1])))
     return sorted(out, key=lambda ps: -ps[1])

@@ -37,6 +37,7 @@ import numpy as np
 import _common
 from bevclassic.config import parse_overrides
 from bevclassic.dataset import Dataset
+from bevclassic.alignment.correlation import level_states
 from bevclassic.diagnosis import fine_loss, pose_errors, seeds_hold, truth_probe
 from bevclassic.geometry import Pose2D
 from bevclassic.grid import SearchGrid
@@ -48,10 +49,11 @@ from bevclassic.presets import resolve
 SLIDE_RATIO = 3.0
 
 
-def _state_errors(states, truth: Pose2D) -> list[dict]:
+def _state_errors(debug, level, truth: Pose2D) -> list[dict]:
+    """Each hypothesis an alignment recorded at ``level`` (None: its last), against the truth."""
     out = []
-    for yaw_deg, xy, score, seeded in states:
-        e = pose_errors(Pose2D(float(xy[0]), float(xy[1]), math.radians(yaw_deg)), truth)
+    for pose, score, seeded in level_states(debug, level):
+        e = pose_errors(pose, truth)
         out.append({"err": round(e["err"], 2), "yaw_err": round(e["yaw_err"], 1), "score": round(float(score), 4),
                     "seed": bool(seeded)})
     return out
@@ -127,14 +129,12 @@ def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, 
     for a in aligned:
         al = a.alignment
         e = pose_errors(al.pose, truth) if al.pose is not None else None
-        last = max((k for k in al.debug if k.startswith("level") and k.endswith("_states")), default=None,
-                   key=lambda k: int(k[5:-7]) if k[5:-7].isdigit() else -1)
         rec["aligned"].append({
             "rank": a.rank, "cell": list(a.candidate.cell), "score": round(float(a.score), 4),
             "ok": bool(al.ok), "confidence": round(float(al.confidence), 4),
             "err": None if e is None else round(e["err"], 3), "yaw_err": None if e is None else round(e["yaw_err"], 2),
-            "level0": _state_errors(al.debug.get("level0_states", []), truth),
-            "final": _state_errors(al.debug.get(last, []), truth) if last else [],
+            "level0": _state_errors(al.debug, 0, truth),
+            "final": _state_errors(al.debug, None, truth),
             "alternatives": [dict(pose_errors(p, truth), score=round(float(s), 4))
                              for p, s, _s0 in al.debug.get("alternatives", [])]})
         if "corridor" in al.debug:  # the aligner searched the answer's road again (corridor_reach_m)
@@ -157,10 +157,8 @@ def diagnose_sample(loc: Localizer, query, window, grid: SearchGrid, retrieval, 
 
 
 def _answer_state(al):
-    """The answer's own last-level state (yaw_deg, xy, score, ...) of an alignment's debug."""
-    last = max((k for k in al.debug if k.startswith("level") and k.endswith("_states") and k[5:-7].isdigit()),
-               key=lambda k: int(k[5:-7]))
-    return min(al.debug[last], key=lambda st: math.hypot(st[1][0] - al.pose.x, st[1][1] - al.pose.y))
+    """The answer's own last-level state (pose, score, seeded) of an alignment's debug."""
+    return min(level_states(al.debug), key=lambda st: st[0].distance(al.pose))
 
 
 def corridor_probe(loc: Localizer, query, window, grid: SearchGrid, aligned, truth: Pose2D) -> dict:
@@ -173,7 +171,7 @@ def corridor_probe(loc: Localizer, query, window, grid: SearchGrid, aligned, tru
     cfg = loc.aligner.config
     peaks = last_level_along_road(query, window, grid, aligned.candidate, al.pose, cfg,
                                   turn_across_m=cfg.corridor_turn_across_m)
-    out = {"answer_score": round(float(_answer_state(al)[2]), 4)}
+    out = {"answer_score": round(float(_answer_state(al)[1]), 4)}
     if peaks:
         e = pose_errors(peaks[0].pose, truth)
         out.update(best_score=round(float(peaks[0].score), 4), best_err=round(e["err"], 3),

@@ -164,3 +164,14 @@ def test_tally_counts_stages_and_fine_losses_and_skips_samples_without_a_verdict
                {"stage": "fine", "loss": "pruned"}, {"stage": "found"}])
     assert t["n"] == 5 and t["found"] == 2 and t["coarse"] == 1 and t["fine"] == 2 and t["outside"] == 0
     assert t["fine_losses"]["level0"] == 1 and t["fine_losses"]["pruned"] == 1 and t["fine_losses"]["reselect"] == 0
+
+
+def test_level_states_reads_the_records_the_correlation_aligner_writes():
+    from bevclassic.alignment.correlation import level_states
+
+    debug = {"level0_states": [(90.0, (1.0, 2.0), 0.5, False)], "level2_states": [(-90.0, (3.0, 4.0), 0.8, True)],
+             "level0_best_surface": np.zeros((3, 3)), "alternatives": []}
+    (pose, score, seed), = level_states(debug)
+    assert (pose.x, pose.y, score, seed) == (3.0, 4.0, 0.8, True) and pose.yaw == pytest.approx(-math.pi / 2)
+    assert level_states(debug, 0)[0][0].yaw == pytest.approx(math.pi / 2)
+    assert level_states(debug, 1) == [] and level_states({}) == [] and level_states(None) == []

@@ -437,6 +437,20 @@ def correlation_search(query: BEVRaster, window: MapRaster, region: SearchRegion
     return peak, max(s0, 1e-9), second, debug
 
 
+def level_states(debug, level: int | None = None) -> list[tuple[Pose2D, float, bool]]:
+    """The hypotheses a search recorded at one level of its ``debug`` (``level<i>_states``, as
+    :func:`_recorded` writes them): (pose, score at that level, whether it is the coarse pose's basin), in
+    the search's order; ``level`` None: the last level recorded. [] when ``debug`` holds none (another
+    aligner). The one reader of those records (p_2m's evidence, the diagnoses)."""
+    keys = {int(k[5:-7]): k for k in (debug or {}) if k.startswith("level") and k.endswith("_states")
+            and k[5:-7].isdigit()}
+    key = (keys[max(keys)] if keys else None) if level is None else keys.get(level)
+    if key is None:
+        return []
+    return [(Pose2D(float(xy[0]), float(xy[1]), wrap_angle(math.radians(float(yaw_deg)))), float(score), bool(seed))
+            for yaw_deg, xy, score, seed, *_ in debug[key]]
+
+
 def _recorded(states: list) -> list:
     """A level's states as ``debug["level<i>_states"]`` records them (what the p_2m evidence and the
     diagnoses read): (yaw_deg, xy to the cm, score, is the seed's)."""
