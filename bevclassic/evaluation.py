@@ -139,7 +139,9 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float, calibr
         pose = None
     return Prediction(sample_id, result.cell, pose,
                       score=_round(result.score) or 0.0, ok=bool(result.ok), time_s=_round(time_s) or 0.0,
-                      extra=extra, p_2m=(_round(result.p_2m, 4) or 0.0) if calibrated else None,
+                      # unrounded: a threshold decides on the line as the localizer decided on the result
+                      # (0.89996 written as 0.9 was covered at 0.9 while localize said REJECT)
+                      extra=extra, p_2m=float(result.p_2m) if calibrated else None,
                       hypotheses=tuple(result.hypotheses))
 
 

@@ -134,3 +134,18 @@ def test_eval_counts_where_the_misses_were_lost(noisy_town, tmp_path):
                for p in preds.values())
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["diagnosis"] == d
     assert "## Where the misses were lost" in (tmp_path / "run" / "report.md").read_text()
+
+
+def test_a_prediction_line_keeps_p_2m_unrounded_so_thresholds_decide_as_the_localizer_did():
+    """p_2m 0.89996 was written as 0.9: covered at 0.9 in metrics.json while localize said REJECT (probe22)."""
+    from types import SimpleNamespace
+
+    from bevclassic.evaluation import to_prediction
+    from bevclassic.geometry import Pose2D
+
+    retrieval = SimpleNamespace(margin=0.1, cell_scores=[[0.5]], best=None, candidates=())
+    result = SimpleNamespace(ok=True, reason="", confidence=0.5, retrieval=retrieval, frames_used=1, chosen=None,
+                             timings={}, pose=Pose2D(1.0, 2.0, 0.0), cell=(0, 0), score=0.5, p_2m=0.89996,
+                             hypotheses=())
+    line = to_prediction("s", result, time_s=0.1, cpu_s=0.1)
+    assert line.p_2m == 0.89996 and not line.p_2m >= 0.9
