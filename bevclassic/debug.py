@@ -314,23 +314,19 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
     files["window"] = save_rgb(out / "window.png", wimg).name
     panels.append(label(wimg, "window: cell scores, #1 red, #2-#5 cyan (next coarse cells), hypotheses orange, "
                               "truth green"))
-    place_verdict = None
-    if result.retrieval is not None and "place_search" in result.retrieval.debug:
-        from .retrieval.place_search import place_search_verdict
+    window_verdict = None
+    if truth is not None:
+        from .diagnosis import window_search_verdict
 
-        if truth is not None:  # the pose written (None when declined), not a declined alignment's
-            place_verdict = place_search_verdict(result.retrieval.debug["place_search"], truth, result.pose)
+        # where the search met and lost the truth (and a place search's own verdict); with the query, a
+        # fine-stage loss is told a search loss from a score loss
+        window_verdict = window_search_verdict(result, truth, grid, aligner=localizer.aligner, query=result.query,
+                                               window=window)
+    place_verdict = window_verdict.get("place_search") if window_verdict is not None else None
+    if result.retrieval is not None and "place_search" in result.retrieval.debug:
         pimg = _places_picture(window, result, truth, place_verdict, base)
         files["places"] = save_rgb(out / "places.png", pimg).name
         panels.append(label(pimg, "place search: shortlist, rescored, truth green, answer red"))
-    window_verdict = None
-    if truth is not None and place_verdict is None:
-        from .diagnosis import window_search_verdict
-
-        # where the window search met and lost the truth; with the query, a fine-stage loss is told a search
-        # loss from a score loss
-        window_verdict = window_search_verdict(result, truth, grid, aligner=localizer.aligner, query=result.query,
-                                               window=window)
     ov = _overlay(window, result, truth)
     if ov is not None:
         files["overlay"] = save_rgb(out / "overlay.png", ov).name
@@ -413,9 +409,8 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
     lines = [f"{sample_id}: {verdict}; top-1 cell {result.cell} (truth {true_cell}); p_2m {result.p_2m:.2f}, "
              f"{len(result.hypotheses)} hypotheses"]
     if window_verdict is not None and window_verdict["stage"] != "found":
-        lines.append(window_verdict["message"])
-    elif place_verdict is not None and place_verdict["stage"] != "found":
-        lines.append(f"place search lost the truth at: {place_verdict['stage']}")
+        where = f" (place search: {place_verdict['stage']})" if place_verdict is not None else ""
+        lines.append(window_verdict["message"] + where)
     title = np.zeros((28 + 22 * (len(lines) - 1), comp.shape[1], 3), np.uint8)
     for i, text in enumerate(lines):
         # the verdict is cut to the picture's width, about 6 px a character at this size (bundle.json has it whole)

@@ -5,12 +5,15 @@ ground truth) wants to know which stage lost it, and whether a wider search woul
 it or the map and the query simply prefer the wrong place. :func:`window_search_verdict` reads
 a :class:`~bevclassic.localizer.LocalizationResult` against that truth:
 
-- ``found``: the pose is within 2 m;
+- ``found``: the pose written as ok is within 2 m;
 - ``outside``: the truth is not in the search window (the prior was wrong, no search can help);
-- ``declined``: no pose was computed (the result's reason says why);
-- ``coarse``: the truth's cell is not in the chosen cell's 3 x 3 block (the retrieval ranked a
-  look-alike higher, or never scored the truth's cell);
-- ``fine``: the truth was in the block but the fine stage ended elsewhere, with one of
+- ``declined``: no pose was written as ok, although the best pose found is within 2 m (the
+  localizer's ``min_confidence`` declined it), or no candidate reached the fine stage (a
+  declined pose that is wrong is judged as the coarse or fine stage's loss);
+- ``coarse``: the truth's cell is in no block the fine stage searched (the top cell's 3 x 3 block;
+  with ``top_k`` > 1 each aligned candidate's): the retrieval ranked a look-alike higher, or never
+  scored the truth's cell;
+- ``fine``: the truth was in a searched block but the fine stage ended elsewhere, with one of
   :data:`FINE_LOSSES` as ``loss``.
 
 With the query and the window (and the correlation aligner), a fine-stage loss is also told a
@@ -30,7 +33,7 @@ import numpy as np
 from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid
 
-__all__ = ["FINE_LOSSES", "FOUND_M", "STAGES", "pose_errors", "seeds_hold", "fine_loss", "truth_probe",
+__all__ = ["FINE_LOSSES", "FOUND_M", "STAGES", "pose_errors", "seeds_hold", "searched", "fine_loss", "truth_probe",
            "window_search_verdict", "brief", "tally"]
 
 #: a pose within this distance of the truth is found (the issue's R@2 m)
@@ -72,15 +75,26 @@ def seeds_hold(candidate, truth: Pose2D, aligner_config) -> bool:
     return any(math.degrees(abs(angle_diff(s, truth.yaw))) <= span for s in seeds)
 
 
-def fine_loss(result, truth: Pose2D, aligner_config=None) -> str:
-    """The :data:`FINE_LOSSES` label of a result whose top cell's block held the truth but whose
-    pose is more than FOUND_M off (reads the aligner's recorded level states; an aligner that
-    records none gives ``final_pick`` when the top cell's pose exists)."""
-    r0 = next((a for a in result.aligned if a.rank == 0), None)
+def searched(result, true_cell) -> object | None:
+    """The aligned candidate whose 3 x 3 block (the fine stage's search) holds ``true_cell``: the chosen one if
+    its block does, else the best-ranked such; None when no aligned block holds it."""
+    holding = [a for a in result.aligned if SearchGrid.cells_within(tuple(a.candidate.cell), tuple(true_cell), 1)]
+    chosen = None if result.chosen is None else result.aligned[result.chosen]
+    if chosen is not None and any(a is chosen for a in holding):
+        return chosen
+    return min(holding, key=lambda a: a.rank) if holding else None
+
+
+def fine_loss(result, truth: Pose2D, aligner_config=None, aligned=None) -> str:
+    """The :data:`FINE_LOSSES` label of a result whose fine stage searched the truth's block (``aligned``, the
+    candidate of that block; default: the top-ranked one) but whose pose is more than FOUND_M off. Reads the
+    aligner's recorded level states; an aligner that records none gives ``final_pick`` when the block's pose
+    exists."""
+    r0 = aligned if aligned is not None else next((a for a in result.aligned if a.rank == 0), None)
     chosen = None if result.chosen is None else result.aligned[result.chosen]
     if r0 is None or r0.alignment.pose is None:
         return "failed"
-    if chosen is not None and chosen.rank != 0 and pose_errors(r0.alignment.pose, truth)["err"] <= FOUND_M:
+    if chosen is not None and chosen is not r0 and pose_errors(r0.alignment.pose, truth)["err"] <= FOUND_M:
         return "reselect"
     if aligner_config is not None and not seeds_hold(r0.candidate, truth, aligner_config):
         return "seed_heading"
@@ -132,8 +146,14 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
     scored it), its score and the best cell's, whether it was in the top cell and its 3 x 3 block;
     a fine-stage loss adds ``loss`` and, given ``aligner`` (a correlation aligner), ``query`` and
     ``window``, ``probe``: the truth's and the answer's last-level scores and ``kind`` search /
-    score."""
+    score. After a whole-map place search, ``place_search`` is that search's own verdict
+    (:func:`~bevclassic.retrieval.place_search.place_search_verdict`)."""
     out: dict = {"stage": "", "message": "", "error_m": None, "yaw_error_deg": None}
+    trace = (result.retrieval.debug or {}).get("place_search") if result.retrieval is not None else None
+    if trace is not None:  # a whole-map place search: where it met and lost the truth, in its own steps
+        from .retrieval.place_search import place_search_verdict
+
+        out["place_search"] = place_search_verdict(trace, truth, result.pose)
     pose = result.pose
     if pose is None and result.chosen is not None:  # declined on confidence: the best pose found
         pose = result.aligned[result.chosen].alignment.pose
@@ -157,11 +177,16 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
                best_cell_score=float(np.max(scores)) if scores.size and np.isfinite(np.max(scores)) else None,
                cells=int(scores.size))
     out["in_top_cell"] = bool(best is not None and tuple(best.cell) == tuple(true_cell))
-    out["in_block"] = bool(best is not None and SearchGrid.cells_within(tuple(best.cell), tuple(true_cell), 1))
+    # the blocks the fine stage searched: each aligned candidate's (top_k of them), else the top one's
+    block = searched(result, true_cell)
+    out["in_block"] = bool(block is not None or (not result.aligned and best is not None and
+                                                 SearchGrid.cells_within(tuple(best.cell), tuple(true_cell), 1)))
     if out["error_m"] is not None and out["error_m"] <= FOUND_M:
-        declined = "" if result.ok else f" (the best pose found; not written as ok: {result.reason})"
-        out.update(stage="found",
-                   message=f"found: {out['error_m']:.2f} m and {out['yaw_error_deg']:.1f} deg off{declined}")
+        if result.ok:
+            out.update(stage="found", message=f"found: {out['error_m']:.2f} m and {out['yaw_error_deg']:.1f} deg off")
+        else:  # a miss by the paper's metrics: no pose was written as ok
+            out.update(stage="declined", message=f"declined: the best pose found is {out['error_m']:.2f} m off, but "
+                                                 f"it was not written as ok ({result.reason})")
         return out
     if pose is None and not result.aligned:
         out.update(stage="declined", message=f"declined before the fine stage: {result.reason or 'no candidate'}")
@@ -177,18 +202,17 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
         out.update(stage="coarse", message=f"lost by the coarse stage ({where}): {why}")
         return out
     aligner_config = getattr(aligner, "config", None)
-    loss = fine_loss(result, truth, aligner_config)
+    loss = fine_loss(result, truth, aligner_config, block)
     out.update(stage="fine", loss=loss)
-    text = {"reselect": "a lower-ranked cell replaced the top cell's pose, which was right",
-            "failed": "the top cell's alignment found no pose",
+    text = {"reselect": "another candidate's pose was chosen over the truth's block's, which was right",
+            "failed": "the alignment of the truth's block found no pose",
             "seed_heading": "no heading the coarse stage seeded the fine stage with is near the true one",
             "level0": "the truth's basin was not among the coarsest level's hypotheses",
             "pruned": "the truth's basin was a coarse hypothesis, but the finer levels dropped it or slid it away",
             "final_pick": "a last-level state at the truth existed, but another scored higher"}[loss]
-    msg = f"lost by the fine stage ({where}; the truth was in the chosen block): {text}"
+    msg = f"lost by the fine stage ({where}; the truth was in a block it searched): {text}"
     if query is not None and window is not None and aligner is not None:
-        r0 = next((a for a in result.aligned if a.rank == 0), None)
-        probe = truth_probe(r0, truth, query, window, grid, aligner)
+        probe = truth_probe(block, truth, query, window, grid, aligner)
         if probe is not None:
             out["probe"] = probe
             if probe["kind"] == "search" and loss == "final_pick":
@@ -209,10 +233,12 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
 
 def brief(verdict: dict) -> dict:
     """The part of a verdict a prediction line carries (``diagnosis``): stage, fine loss, the truth's cell
-    rank; no message, no probe."""
+    rank, the place search's stage; no message, no probe."""
     out = {"stage": verdict["stage"]}
     if "loss" in verdict:
         out["loss"] = verdict["loss"]
+    if verdict.get("place_search"):
+        out["place_stage"] = verdict["place_search"]["stage"]
     if verdict.get("true_cell_rank") is not None:
         out["true_cell_rank"] = verdict["true_cell_rank"]
     return out

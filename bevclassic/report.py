@@ -49,8 +49,9 @@ def number_text(v, unit="", nd: int = 2) -> str:
 
 #: what each stage of a search verdict says, in the report's words (bevclassic.diagnosis.STAGES)
 _STAGE_TEXT = {"found": "found (within 2 m)", "outside": "the truth outside its search window",
-               "declined": "declined before the fine stage", "coarse": "lost by the coarse stage (the truth's cell "
-               "outside the chosen 3 x 3 block)", "fine": "lost by the fine stage inside the chosen block"}
+               "declined": "declined (no pose written as ok; the best one found was right, or none was found)",
+               "coarse": "lost by the coarse stage (the truth's cell in no block the fine stage searched)",
+               "fine": "lost by the fine stage inside a block it searched"}
 
 
 def _diagnosis_lines(d: Mapping) -> list[str]:
@@ -60,7 +61,8 @@ def _diagnosis_lines(d: Mapping) -> list[str]:
     n = d["n"]
     lines = ["## Where the misses were lost", "",
              f"Of {n} samples with a verdict (each compares the run's answer with the truth after the fact; "
-             "`bevclassic localize DATASET --id ID` tells one sample's search loss from its score loss):", "",
+             "`bevclassic localize DATASET --id ID --preset RUN`, RUN this run's folder for its configuration, "
+             "tells one sample's search loss from its score loss):", "",
              "| stage | samples | share |", "|---|---|---|"]
     for stage in STAGES:
         lines.append(f"| {_STAGE_TEXT[stage]} | {d[stage]} | {pct(d[stage] / n)} |")

@@ -175,3 +175,52 @@ def test_level_states_reads_the_records_the_correlation_aligner_writes():
     assert (pose.x, pose.y, score, seed) == (3.0, 4.0, 0.8, True) and pose.yaw == pytest.approx(-math.pi / 2)
     assert level_states(debug, 0)[0][0].yaw == pytest.approx(math.pi / 2)
     assert level_states(debug, 1) == [] and level_states({}) == [] and level_states(None) == []
+
+
+def _result(aligned, chosen, *, ok, pose, cell_scores, best_cell):
+    retrieval = SimpleNamespace(cell_scores=np.asarray(cell_scores, float), debug={},
+                                best=SimpleNamespace(cell=best_cell))
+    return SimpleNamespace(aligned=tuple(aligned), chosen=chosen, ok=ok, pose=pose, reason="" if ok else
+                           "declined: confidence 0.100 < min_confidence 0.300", retrieval=retrieval)
+
+
+def _aligned(rank, cell, pose, states=None):
+    debug = {} if states is None else {"level0_states": states, "level2_states": states}
+    return SimpleNamespace(rank=rank, candidate=SimpleNamespace(cell=cell, pose=pose, headings=()),
+                           alignment=SimpleNamespace(pose=pose, debug=debug))
+
+
+def test_a_right_pose_the_localizer_declined_is_declined_not_found():
+    """Recall@2 m counts it a miss, so the verdict may not call it found (review22b)."""
+    grid = SearchGrid((0.0, 0.0, 500.0, 500.0), 10)
+    truth = Pose2D(125.0, 375.0, 0.0)
+    right = Pose2D(125.5, 375.0, 0.0)
+    scores = np.zeros((10, 10))
+    scores[2, 2] = 1.0
+    r = _result([_aligned(0, (2, 2), right)], 0, ok=False, pose=None, cell_scores=scores, best_cell=(2, 2))
+    v = window_search_verdict(r, truth, grid)
+    assert v["stage"] == "declined" and v["error_m"] == pytest.approx(0.5) and "min_confidence" in v["message"]
+    ok = _result([_aligned(0, (2, 2), right)], 0, ok=True, pose=right, cell_scores=scores, best_cell=(2, 2))
+    assert window_search_verdict(ok, truth, grid)["stage"] == "found"
+
+
+def test_with_top_k_the_block_of_any_aligned_candidate_counts_as_searched():
+    """top_k 3: the truth in the second candidate's block, whose alignment ended 9 m off, is the fine stage's loss,
+    not the coarse stage's (review22b)."""
+    grid = SearchGrid((0.0, 0.0, 500.0, 500.0), 10)
+    truth = Pose2D(375.0, 125.0, 0.0)  # cell (7, 7)
+    scores = np.zeros((10, 10))
+    scores[2, 2], scores[7, 7] = 1.0, 0.9
+    off = Pose2D(384.0, 125.0, 0.0)
+    states = [(0.0, (384.0, 125.0), 0.9, True)]
+    far = Pose2D(125.0, 375.0, 0.0)
+    r = _result([_aligned(0, (2, 2), far), _aligned(1, (7, 7), off, states)], 1, ok=True, pose=off,
+                cell_scores=scores, best_cell=(2, 2))
+    v = window_search_verdict(r, truth, grid)
+    assert v["stage"] == "fine" and v["in_block"] and not v["in_top_cell"]
+    assert v["loss"] == "level0"  # the block's only level-0 state lies 9 m off, beyond the 4 m basin
+    near0 = _aligned(1, (7, 7), off)
+    near0.alignment.debug = {"level0_states": [(0.0, (377.0, 125.0), 0.9, True)], "level2_states": states}
+    r2 = _result([_aligned(0, (2, 2), far), near0], 1, ok=True, pose=off, cell_scores=scores, best_cell=(2, 2))
+    cfg = SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
+    assert fine_loss(r2, truth, cfg, r2.aligned[1]) == "pruned"  # level 0 had it (2 m), the last level slid

@@ -92,8 +92,8 @@ def run(args) -> int:
     print(f"  top-1 cell {b['cell']} (truth cell {b['true_cell']})")
     if b.get("window_search"):  # where the search met and lost the truth (bevclassic.diagnosis)
         print(f"  verdict   {b['window_search']['message']}")
-    elif b.get("place_search"):
-        print(f"  verdict   place search: {b['place_search']['stage']}")
+    if b.get("place_search"):
+        print(f"  place search  {b['place_search']['stage']}")
     print(f"  timings   " + ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in b["timings_s"].items()))
     print(f"  bundle    {args.out}/composite.png, {args.out}/bundle.json")
     return 0
