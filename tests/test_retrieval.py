@@ -202,7 +202,7 @@ def test_pyramid_index_built_for_a_smaller_search_is_refused(town, grid):
     small = PyramidRetriever(PyramidRetriever.Config(final_places=2, final_search_m=1.0))
     index = small.prepare(town.crop(grid.window), grid)
     wide = PyramidRetriever(PyramidRetriever.Config(final_places=2, final_search_m=3.0,
-                                                    final_skip_margin=2.0))
+                                                    final_places_confident=2))  # the final search runs
     q = render_query(town, drive_poses(town, grid, 1, seed=8)[0], EgoFrame.square(100.0, 0.5))
     with pytest.raises(InputError, match="rebuild"):
         wide.retrieve(q, index)

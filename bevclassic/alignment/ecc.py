@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import option
+from ..config import check_options, option
 from ..geometry import CV_FROM_CONTINUOUS, Pose2D, angle_diff, pixel_transform
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
@@ -50,10 +50,12 @@ class EccAligner:
         #: reject an ECC step larger than this (the seed is kept)
         max_shift_m: float = 2.0
         max_rotation_deg: float = 2.0
-        #: reject an ECC step that lowers the multi-class NCC by more than this
-        max_ncc_loss: float = 0.0
+        #: reject an ECC step that lowers the multi-class NCC by more than this (the NCC is in
+        #: [-1, 1], so 2 never rejects)
+        max_ncc_loss: float = option(0.0, ge=0.0, le=2.0)
 
         def __post_init__(self):
+            check_options(self, "aligner[ecc]")  # the option() ranges also for Config(...) built directly
             if self.iterations < 1 or self.epsilon <= 0:
                 raise ValueError("iterations must be >= 1 and epsilon > 0")
             if self.gauss_filter < 1 or self.gauss_filter % 2 == 0:

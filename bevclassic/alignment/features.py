@@ -33,7 +33,7 @@ from typing import Literal
 
 import numpy as np
 
-from ..config import option
+from ..config import check_options, option
 from ..geometry import CV_FROM_CONTINUOUS
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
@@ -83,7 +83,7 @@ class FeatureConfig:
     #: decline with fewer inliers than this
     min_inliers: int = option(6, ge=3)
     #: decline transforms whose axis scale differs from 1 by more than this
-    max_scale_error: float = 0.15
+    max_scale_error: float = option(0.15, ge=0)
     #: decline transforms that shear the query axes by more than this
     max_skew_deg: float = 6.0
     #: keypoints this close to unknown query pixels are dropped (the border is not on the map)
@@ -92,6 +92,7 @@ class FeatureConfig:
     map_margin_m: float = 60.0
 
     def __post_init__(self):
+        check_options(self, "aligner[features]")  # the option() ranges also for Config(...) built directly
         if not self.scales or any(s <= 0 for s in self.scales):
             raise ValueError("scales must be positive numbers")
         if not 0 < self.ratio <= 1:

@@ -37,7 +37,7 @@ from ..registry import register
 from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
-from .correlation import build_candidates, default_channels
+from .correlation import MAX_EDGE_SIGMA_M, build_candidates, default_channels
 
 #: most rings and circular harmonics: the index holds rings x (harmonics + 1) complex planes per channel and
 #: position, and the dense build twice that over the window (rings=100000 asked 6.9 GiB, harmonics=10^6 103 GiB);
@@ -153,9 +153,9 @@ class DescriptorRetriever:
         harmonics: int = option(3, ge=0, le=MAX_HARMONICS)
         radius_m: float = option(48.0, gt=0.0)
         channels: dict[str, float] = field(default_factory=default_channels)
-        edge_sigma_m: float = 1.0
+        edge_sigma_m: float = option(1.0, ge=0, le=MAX_EDGE_SIGMA_M)
         #: rings observed less than this fraction are left out of the comparison
-        min_ring_coverage: float = 0.5
+        min_ring_coverage: float = option(0.5, ge=0.0, le=1.0)
         min_valid_fraction: float = 0.02
         max_candidates: int = 10
         headings_per_candidate: int = 3

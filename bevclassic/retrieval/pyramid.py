@@ -304,8 +304,9 @@ class PyramidRetriever:
         final_edge_sigma_m: float = option(1.5, ge=0, le=MAX_EDGE_SIGMA_M)
         #: when the fine stage's margin is at least this already, only the best
         #: ``final_places_confident`` places are searched again (0: none; it still sharpens
-        #: the pose, which decides the cell near a cell boundary)
-        final_skip_margin: float = 0.15
+        #: the pose, which decides the cell near a cell boundary); a margin is in [0, 1], and
+        #: ``final_places_confident = final_places`` searches them all again whatever the margin
+        final_skip_margin: float = option(0.15, ge=0.0, le=1.0)
         final_places_confident: int = 1
         channels: dict[str, float] = field(default_factory=default_channels)
         #: boundary softening at the fine level (sharp: it ranks the final hypotheses)
@@ -317,7 +318,7 @@ class PyramidRetriever:
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: floor of the local map spread in the coarse whitening (avoids amplifying noise)
-        whiten_floor: float = 0.05
+        whiten_floor: float = option(0.05, gt=0.0)
         #: marking-only channels are correlated within the query's farthest observed
         #: marking plus this margin (perception sees paint only near the car); < 0: whole disc
         marking_margin_m: float = 4.0
@@ -361,7 +362,7 @@ class PyramidRetriever:
         #: less often than the two together (eval/results/city_scale_notes.md, "Session 10, rank6")
         place_prior_weight: float = option(0.3, ge=0.0)
         #: query rings observed less than this fraction end the descriptor
-        place_min_coverage: float = 0.5
+        place_min_coverage: float = option(0.5, gt=0.0, le=1.0)
         #: marking-only channels are described too, over their first ``place_marking_rings``
         #: rings (perception sees paint only near the car; 0: not described)
         place_marking_rings: int = option(2, ge=0)
@@ -421,8 +422,6 @@ class PyramidRetriever:
             for name in ("place_rescore_m", "place_refine_search_m"):
                 if getattr(self, name) > reach:
                     raise ValueError(f"{name} must not exceed the fine level's search")
-            if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
-                raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.place_headings > self.coarse_rotations:
                 raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
                                  f"got {self.place_headings}")

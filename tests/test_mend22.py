@@ -1,0 +1,50 @@
+"""Session 22 mend: small review findings (review22a) in the retrieval, alignment, CLI, evaluation,
+learned and vector modules."""
+from __future__ import annotations
+
+import pytest
+
+from bevclassic import registry
+from bevclassic.config import ConfigError, from_mapping
+
+# float options whose sign or size carries meaning, so "a finite number" is their range: a negative
+# marking_margin_m / min_channel_area_m2 switches the marking disc / structure test off, a negative
+# place_search_min_km2 the place search; the correlation aligner's seed_margin and min_confidence are
+# in alignment/correlation.py, outside this helper's files (eval/results/mend22_notes.md)
+UNBOUNDED_ON_PURPOSE = {"channels", "marking_margin_m", "min_channel_area_m2", "place_search_min_km2",
+                        "seed_margin", "min_confidence"}
+
+
+@pytest.mark.parametrize("kind, name", [("retriever", "pyramid"), ("retriever", "correlation"),
+                                        ("retriever", "descriptors"), ("aligner", "orb"), ("aligner", "sift"),
+                                        ("aligner", "akaze"), ("aligner", "ecc")])
+def test_every_float_option_has_a_range(kind, name):
+    (entry,) = [d for d in registry.describe(kind) if d["name"] == name]
+    unbounded = [k for k, v in entry["ranges"].items()
+                 if v == "a finite number" and k.rsplit(".", 1)[-1] not in UNBOUNDED_ON_PURPOSE]
+    assert unbounded == []
+
+
+@pytest.mark.parametrize("kind, name, key, value", [
+    ("retriever", "pyramid", "whiten_floor", 0.0),       # divided by zero in local_normalize
+    ("retriever", "pyramid", "whiten_floor", -0.05),
+    ("retriever", "pyramid", "final_skip_margin", 1.5),  # a margin is in [0, 1]
+    ("retriever", "pyramid", "final_skip_margin", -0.1),
+    ("retriever", "pyramid", "place_min_coverage", 0.0),
+    ("retriever", "descriptors", "edge_sigma_m", 1000.0),  # 29 s prepare; its siblings cap it at 50
+    ("retriever", "descriptors", "min_ring_coverage", 1.5),
+    ("retriever", "descriptors", "min_ring_coverage", -0.5),
+    ("aligner", "orb", "max_scale_error", -0.1),
+    ("aligner", "sift", "max_scale_error", -0.1),
+    ("aligner", "akaze", "max_scale_error", -0.1),
+    ("aligner", "ecc", "max_ncc_loss", -0.1),            # an NCC loss is in [0, 2]
+    ("aligner", "ecc", "max_ncc_loss", 3.0),
+])
+def test_out_of_range_option_is_refused_by_key(kind, name, key, value):
+    cls = registry.get(kind, name).cls.Config
+    with pytest.raises(ConfigError, match=key):
+        from_mapping(cls, {key: value}, where=f"{kind}[{name}]")
+    with pytest.raises(ConfigError, match=key):  # built directly too
+        cls(**{key: value})
+    cls()  # the defaults are in range
+
