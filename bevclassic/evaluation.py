@@ -40,6 +40,7 @@ that share the window. Workers exit when this process dies, however it dies
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import numbers
@@ -185,6 +186,23 @@ def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, loc
         pass
     return {"dataset": Dataset(dataset_dir, allow_outside=allow_outside),
             "localizer": localizer if localizer is not None else Localizer(config)}
+
+
+@contextlib.contextmanager
+def _cv2_threads_kept():
+    """Put OpenCV's thread count back as it was on leaving: :func:`_open_state` sets one thread, which a
+    pool or Dask worker keeps, but an in-process run must not leave the caller's OpenCV single-threaded."""
+    try:
+        import cv2
+
+        threads = cv2.getNumThreads()
+    except Exception:  # noqa: BLE001 - as _open_state: no OpenCV, nothing to restore
+        cv2 = None
+    try:
+        yield
+    finally:
+        if cv2 is not None:
+            cv2.setNumThreads(threads)
 
 
 def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> None:
@@ -627,15 +645,16 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                 run_on_dask(scheduler, str(ds.root.resolve()), cfg, ids, writer, on_result,
                             allow_outside=ds.allow_outside)
             elif workers <= 1 or len(ids) <= 1:
-                _init_state(str(ds.root), cfg, ds.allow_outside, localizer=given)
-                try:
-                    for sid in ids:
-                        pred = _localize_one(sid)
-                        writer.write(pred)
-                        if on_result:
-                            on_result(pred)
-                finally:
-                    _STATE.clear()
+                with _cv2_threads_kept():
+                    _init_state(str(ds.root), cfg, ds.allow_outside, localizer=given)
+                    try:
+                        for sid in ids:
+                            pred = _localize_one(sid)
+                            writer.write(pred)
+                            if on_result:
+                                on_result(pred)
+                    finally:
+                        _STATE.clear()
             elif ids:
                 _run_pool(str(ds.root), cfg, ids, workers, writer, on_result, ds.allow_outside)
         finally:

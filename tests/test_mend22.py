@@ -48,3 +48,27 @@ def test_out_of_range_option_is_refused_by_key(kind, name, key, value):
         cls(**{key: value})
     cls()  # the defaults are in range
 
+
+# --- #15: bc.evaluate leaves the caller's OpenCV thread count as it was ----------------------------------
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path_factory.mktemp("small") / "d"
+    write_dataset(d, seed=22, samples=2)
+    return d
+
+
+def test_evaluate_in_process_restores_the_callers_opencv_threads(small_dataset, tmp_path):
+    import cv2
+
+    import bevclassic as bc
+
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(3)  # a caller's choice other than the 1 a run uses
+        run = bc.evaluate(small_dataset, tmp_path / "run", workers=1, plots=False)
+        assert (run.new, run.errors) == (2, 0)
+        assert cv2.getNumThreads() == 3
+    finally:
+        cv2.setNumThreads(before)
