@@ -27,7 +27,6 @@ them into scores in one of two ways (``combine``):
 from __future__ import annotations
 
 import numpy as np
-import scipy.fft as sfft
 
 __all__ = ["rspectrum", "padded_rfft2", "template_spectrum", "irfft2_head", "fast_shape", "normalise",
            "masked_ncc", "masked_ncc_local", "masked_ncc_shifted", "combine", "MapSpectrum", "joint_ncc", "joint_ncc_shared_var",
@@ -44,6 +43,8 @@ _MIN_VAR_FRACTION = 1e-3
 # -- FFTs shared by both modes --------------------------------------------------------------
 def rspectrum(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """``rfft2`` of the last two axes zero-padded to ``shape`` (complex64)."""
+    import scipy.fft as sfft
+
     return sfft.rfft2(np.asarray(stack, np.float32), s=shape, workers=1)
 
 
@@ -51,6 +52,8 @@ def padded_rfft2(small: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """``rfft2`` of templates zero-padded to ``shape``, one axis at a time: the rows that are all
     zero padding are never transformed along the second axis (templates are smaller than
     the canvas)."""
+    import scipy.fft as sfft
+
     a = sfft.rfft(np.asarray(small, np.float32), n=shape[1], axis=-1, workers=1)
     return sfft.fft(a, n=shape[0], axis=-2, workers=1)
 
@@ -73,6 +76,8 @@ def irfft2_head(spec: np.ndarray, shape: tuple[int, int], out: tuple[int, int], 
     overhead) is skipped. ``overwrite``: ``spec`` (a temporary of the caller's) may be
     overwritten by the first pass, which then allocates no second spectrum (the same bits).
     """
+    import scipy.fft as sfft
+
     h, w = int(shape[0]), int(shape[1])
     cols = sfft.ifft(spec, n=h, axis=-2, norm="forward", overwrite_x=overwrite, workers=1)[..., :out[0], :]
     r = sfft.irfft(cols, n=w, axis=-1, norm="forward", workers=1)[..., :out[1]]
@@ -85,6 +90,8 @@ def _corr(tspec: np.ndarray, mspec: np.ndarray, shape, out) -> np.ndarray:
 
 def fast_shape(shape: tuple[int, int]) -> tuple[int, int]:
     """The smallest FFT-friendly size >= ``shape`` (a prime side is several times slower)."""
+    import scipy.fft as sfft
+
     return tuple(sfft.next_fast_len(int(n), real=True) for n in shape)
 
 
@@ -500,6 +507,8 @@ class MapSpectrum:
     """
 
     def __init__(self, layers: np.ndarray, template_shape: tuple[int, int]):
+        import scipy.fft as sfft
+
         c, h, w = layers.shape
         th, tw = template_shape
         if th > h or tw > w:

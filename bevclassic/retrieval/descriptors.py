@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import scipy.fft as sfft
 
 from ..config import check_options, option
 from ..grid import SearchGrid
@@ -172,6 +171,8 @@ class DescriptorRetriever:
         self.specs = F.parse_channels(self.config.channels, where="retriever[descriptors].channels")
 
     def prepare(self, window: MapRaster, grid: SearchGrid) -> DescriptorIndex:
+        import scipy.fft as sfft
+
         cfg = self.config
         size = F.template_size(cfg.resolution, cfg.radius_m)
         canvas = F.map_canvas(window, grid.window, self.specs, resolution=cfg.resolution,
