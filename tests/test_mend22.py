@@ -72,3 +72,30 @@ def test_evaluate_in_process_restores_the_callers_opencv_threads(small_dataset, 
         assert cv2.getNumThreads() == 3
     finally:
         cv2.setNumThreads(before)
+
+
+# --- #23: every CLI failure goes through cli.failed(), so --json always gets its object -----------------
+def test_presets_json_overwrite_prints_the_error_object(capsys):
+    import json
+
+    from bevclassic.cli import main
+
+    assert main(["presets", "--json", "--overwrite"]) == 2
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {"error": "--overwrite applies to --write", "exit_code": 2}
+    assert err.strip() == "bevclassic presets: error: --overwrite applies to --write"
+
+
+def test_no_cli_command_formats_its_error_by_hand():
+    import re
+    from pathlib import Path
+
+    import bevclassic.cli as cli
+
+    # `dataset` keeps its own prints: its prefix names the subcommand ("bevclassic dataset from-map:"),
+    # which failed() does not (eval/results/mend22_notes.md)
+    by_hand = [f"{p.name}:{i}" for p in sorted(Path(cli.__file__).parent.glob("*.py"))
+               if p.name not in ("__init__.py", "dataset.py")
+               for i, line in enumerate(p.read_text().splitlines(), 1)
+               if re.search(r'print\(f?"bevclassic [a-z_-]+: error:', line)]
+    assert by_hand == []

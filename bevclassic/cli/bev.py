@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import add_verbosity, non_negative_int, path
+from . import add_verbosity, failed, non_negative_int, path
 
 
 def _camera_hooks():
@@ -183,9 +183,8 @@ def run(args) -> int:
     if getattr(args, "camera_set", None) and not inputs.sensors.get("cameras"):
         # the camera section runs only for a sample with cameras: the options (a typo too) were ignored;
         # a usage error (exit 2), as a bad --camera-set key is
-        print(f"bevclassic bev: error: {args.source}: --camera-set {' '.join(args.camera_set)} applies to a sample "
-              f"with sensors.cameras; {name} has none (its BEV is the lidar's alone)", file=sys.stderr)
-        return 2
+        return failed(args, f"{args.source}: --camera-set {' '.join(args.camera_set)} applies to a sample "
+                      f"with sensors.cameras; {name} has none (its BEV is the lidar's alone)", 2)
     from ..errors import ConfigError
     from ..registry import create
 
@@ -199,8 +198,7 @@ def run(args) -> int:
         fusion = (create("segmenter", "fusion", parse_overrides(getattr(args, "camera_set", None) or []))
                   if inputs.sensors.get("cameras") and _camera_hooks()[1] is not None else None)
     except ConfigError as e:
-        print(f"bevclassic bev: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     # one writer per folder (two runs interleaved), taken before the BEV is built: a second run is refused
     # at once, and reads the earlier run's list of files (and removes them) only while no other writes them
     with own_folder_lock(out, "bev.json", "bev output folder") as earlier:

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import add_verbosity, non_negative_int, path, positive_int
+from . import add_verbosity, failed, non_negative_int, path, positive_int
 
 
 def add_arguments(p):
@@ -55,8 +55,7 @@ def run(args) -> int:
     from .._io import LOCK_NAMES, check_out_dir, listing
 
     if args.samples < 1 or args.workers < 1:
-        print("bevclassic demo: error: --samples and --workers must be >= 1", file=sys.stderr)
-        return 2
+        return failed(args, "--samples and --workers must be >= 1", 2)
     from ..errors import ConfigError
     from ..localizer import Localizer
     from ..presets import resolve
@@ -65,16 +64,14 @@ def run(args) -> int:
         label, config = resolve(args.preset)
         localizer = Localizer(config)  # its stages, built once: the evaluation's config and the bundle's localizer
     except ConfigError as e:
-        print(f"bevclassic demo: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     out = check_out_dir(args.out)
     mine = [out / n for n in _DEMO_PARTS]
     strangers = sorted(p.name for p in out.iterdir() if p not in mine and p.name not in LOCK_NAMES) \
         if out.is_dir() else []
     if strangers:  # the demo deletes and rewrites its parts: never inside someone else's folder
-        print(f"bevclassic demo: error: {out} holds files the demo did not write ({listing(strangers)}); "
-              f"pick an empty or new --out", file=sys.stderr)
-        return 2
+        return failed(args, f"{out} holds files the demo did not write ({listing(strangers)}); "
+                      f"pick an empty or new --out", 2)
     # its own parts only: a data/ without synth.json, an eval/ that is no run folder, a localize/
     # without bundle.json are someone's (a project's dataset), never deleted nor written into
     from .._io import check_own_folder
@@ -86,8 +83,7 @@ def run(args) -> int:
         check_run_folder(out / "eval")
         check_own_folder(out / "localize", "bundle.json", "localize bundle the demo wrote")
     except InputError as e:
-        print(f"bevclassic demo: error: {e} (or another --out)", file=sys.stderr)
-        return 2
+        return failed(args, f"{e} (or another --out)", 2)
 
     from .._io import DEMO_LOCK, FolderLock
 

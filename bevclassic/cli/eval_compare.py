@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from . import path
+from . import failed, path
 
 #: how every table file eval-compare writes starts
 _HEAD = b"Split: "
@@ -33,8 +33,7 @@ def run(args) -> int:
         try:
             check_own_file(check_out_file(args.out), ours, "a table eval-compare wrote (those start with 'Split: ')")
         except InputError as e:
-            print(f"bevclassic eval-compare: error: {e}", file=sys.stderr)
-            return 1
+            return failed(args, str(e), 1)
     from .._io import first_spellings
 
     # one folder under two spellings (r and r/, ./r, its absolute path, a link to it) was two rows of one
@@ -42,17 +41,13 @@ def run(args) -> int:
     first = first_spellings(args.runs)
     twice = sorted({r for r, f in zip(args.runs, first) if first.count(f) > 1})
     if twice:
-        print(f"bevclassic eval-compare: error: a run folder is given twice ({', '.join(twice)})", file=sys.stderr)
-        return 2
+        return failed(args, f"a run folder is given twice ({', '.join(twice)})", 2)
     if args.names:
         names = [n.strip() for n in args.names.split(",")]  # "a, b" is two names; "a, " a blank row name
         if len(names) != len(args.runs):
-            print(f"bevclassic eval-compare: error: {len(names)} names for {len(args.runs)} runs", file=sys.stderr)
-            return 2
+            return failed(args, f"{len(names)} names for {len(args.runs)} runs", 2)
         if len(set(names)) < len(names) or not all(names):
-            print(f"bevclassic eval-compare: error: --names must name each run once, got {args.names!r}",
-                  file=sys.stderr)
-            return 2
+            return failed(args, f"--names must name each run once, got {args.names!r}", 2)
     else:  # the folder's name ("." is the one it stands for); distinct folders (above) have distinct paths
         names = [Path(r).name or Path(r).resolve().name or str(r) for r in args.runs]
         if len(set(names)) < len(names):  # runs/a/fast, runs/b/fast: rows told apart by path

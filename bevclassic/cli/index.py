@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import path
+from . import failed, path
 
 
 def add_arguments(p):
@@ -54,25 +54,21 @@ def run(args) -> int:
         given = [flag for flag, v in (("--preset", args.preset), ("--set", args.overrides), ("--force", args.force))
                  if v]
         if given:
-            print(f"bevclassic index: error: --prune builds nothing, so {' / '.join(given)} would do nothing; "
-                  "leave them out (it removes the least recently used index files, whatever their config)",
-                  file=sys.stderr)
-            return 2
+            return failed(args, f"--prune builds nothing, so {' / '.join(given)} would do nothing; "
+                          "leave them out (it removes the least recently used index files, whatever their config)", 2)
         return _prune(args)
     try:
         _, config = resolve(args.preset, parse_overrides(args.overrides))
         retriever = Localizer(config).retriever
     except ConfigError as e:
-        print(f"bevclassic index: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     if not MI.supports_map_index(retriever):
         # named as the config names it ('descriptors'), not by its class (DescriptorRetriever)
         name = config["retriever"]["name"]
         indexed = [n for n in registry.available("retriever")
                    if MI.supports_map_index(registry.get("retriever", n).cls)]
-        print(f"bevclassic index: error: retriever '{name}' is prepared per window and has no map index (eval "
-              f"builds nothing ahead for it; retrievers with one: {', '.join(indexed)})", file=sys.stderr)
-        return 2
+        return failed(args, f"retriever '{name}' is prepared per window and has no map index (eval "
+                      f"builds nothing ahead for it; retrievers with one: {', '.join(indexed)})", 2)
     target = Path(args.target)
     if target.is_dir():
         from ..dataset import Dataset
@@ -81,15 +77,12 @@ def run(args) -> int:
         ds = Dataset(target, allow_outside=args.allow_outside_paths)
         folder = Path(args.out) if args.out else MI.cache_dir(ds.root)
         if folder.exists() and not folder.is_dir():  # said before building (minutes on a city map)
-            print(f"bevclassic index: error: --out {folder} is a file; a dataset's indexes go into a folder",
-                  file=sys.stderr)
-            return 2
+            return failed(args, f"--out {folder} is a file; a dataset's indexes go into a folder", 2)
         from .._io import dangling_link
 
         dangling = dangling_link(folder)
         if dangling:  # the save would say only "File exists: FOLDER", after the build
-            print(f"bevclassic index: error: the index folder cannot be created: {dangling}", file=sys.stderr)
-            return 2
+            return failed(args, f"the index folder cannot be created: {dangling}", 2)
         keys = {m: MI.index_key(ds.path(m), ds.classes, retriever) for m in dict.fromkeys(s.map for s in ds)}
         jobs = [(m, MI.cache_file(folder, m, key), key) for m, key in keys.items()]
         load = lambda m: ds.load_map(m)  # noqa: E731
@@ -97,19 +90,16 @@ def run(args) -> int:
         cached = tuple(out for _, out, _ in jobs)  # this run's files: kept by the pruning
     elif target.suffix.lower() == ".png":
         if not args.out:
-            print("bevclassic index: error: --out FILE is required for a single map", file=sys.stderr)
-            return 2
+            return failed(args, "--out FILE is required for a single map", 2)
         if Path(args.out).is_dir() or args.out.endswith(("/", "\\")):  # Path() drops a trailing '/'
-            print(f"bevclassic index: error: --out {args.out} is a folder; a single map's index is a file "
-                  f"(e.g. --out {Path(args.out) / (target.stem + '.npz')})", file=sys.stderr)
-            return 2
+            return failed(args, f"--out {args.out} is a folder; a single map's index is a file "
+                          f"(e.g. --out {Path(args.out) / (target.stem + '.npz')})", 2)
         from .._io import check_out_file
 
         try:  # before the build: a folder that cannot be made (a dangling symlink) failed after it
             check_out_file(args.out)
         except InputError as e:
-            print(f"bevclassic index: error: {e}", file=sys.stderr)
-            return 2
+            return failed(args, str(e), 2)
         from ..raster import CLASSES
 
         jobs = [(target.name, Path(args.out), MI.index_key(target, CLASSES, retriever))]
@@ -117,8 +107,7 @@ def run(args) -> int:
         png_of = lambda m: target  # noqa: E731
         cached = None  # a file of the user's choosing: no cache folder, nothing pruned
     else:
-        print(f"bevclassic index: error: {target} is neither a dataset folder nor a .png map", file=sys.stderr)
-        return 2
+        return failed(args, f"{target} is neither a dataset folder nor a .png map", 2)
     for name, out, key in jobs:
         if not args.force and out.is_file():
             try:
@@ -127,9 +116,8 @@ def run(args) -> int:
                 continue
             except InputError as e:
                 if not MI.is_index_file(out):  # the map itself, someone's file: never overwritten
-                    print(f"bevclassic index: error: {out} exists and is not a map index: not overwritten "
-                          f"(pick another --out)", file=sys.stderr)
-                    return 1
+                    return failed(args, f"{out} exists and is not a map index: not overwritten "
+                                  f"(pick another --out)", 1)
                 print(f"{name}: rebuilding ({e})", file=sys.stderr)
         t0 = time.perf_counter()
         # a cache file under the lock an eval's MapIndexStore takes: it waits and loads this file, and
@@ -158,13 +146,10 @@ def _prune(args) -> int:
     elif target.is_dir():
         folder = target
     else:
-        print(f"bevclassic index: error: --prune needs a dataset or a cache folder, got {target}", file=sys.stderr)
-        return 2
+        return failed(args, f"--prune needs a dataset or a cache folder, got {target}", 2)
     if args.out and not folder.is_dir():  # a typo listed "0 index file(s)" as if the cache were empty
         what = "is a file" if folder.exists() else "does not exist"
-        print(f"bevclassic index: error: --prune --out {folder} {what}; it names the cache folder to prune",
-              file=sys.stderr)
-        return 2
+        return failed(args, f"--prune --out {folder} {what}; it names the cache folder to prune", 2)
     cap = MI.cache_max_bytes()
     for gone in MI.prune_cache(folder, max_bytes=cap):
         print(f"removed {gone.name}")

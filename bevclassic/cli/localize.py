@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 
 from .._io import check_out_dir, check_own_folder
-from . import path
+from . import failed, path
 
 
 def add_arguments(p):
@@ -35,14 +35,12 @@ def run(args) -> int:
         label, config = resolve(args.preset, parse_overrides(args.overrides))
         loc = Localizer(config)
     except ConfigError as e:
-        print(f"bevclassic localize: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     ds = Dataset(args.dataset, allow_outside=args.allow_outside_paths)
     try:
         ds[args.sample_id]
     except KeyError as e:
-        print(f"bevclassic localize: error: {e.args[0]}", file=sys.stderr)
-        return 1
+        return failed(args, str(e.args[0]), 1)
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
     from ..integrity import uncalibrated_reason

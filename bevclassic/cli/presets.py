@@ -2,9 +2,8 @@
 from __future__ import annotations
 
 import json
-import sys
 
-from . import path, print_json
+from . import failed, path, print_json
 
 
 def add_arguments(p):
@@ -23,14 +22,12 @@ def run(args) -> int:
     from ..presets import DEFAULT_PRESET, DESCRIPTIONS, PRESETS, resolve, write_mirror
 
     if args.overwrite and not args.write:
-        print("bevclassic presets: error: --overwrite applies to --write", file=sys.stderr)
-        return 2
+        return failed(args, "--overwrite applies to --write", 2)
     if args.write:
         try:
             written = write_mirror(args.write, overwrite=args.overwrite, option="--write")
         except ConfigError as e:
-            print(f"bevclassic presets: error: {e}", file=sys.stderr)
-            return 1
+            return failed(args, str(e), 1)
         for p in written:
             print(p)
         return 0

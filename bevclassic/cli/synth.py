@@ -5,7 +5,7 @@ import argparse
 import sys
 import time
 
-from . import add_verbosity, path, positive_int, whole_number
+from . import add_verbosity, failed, path, positive_int, whole_number
 
 
 def _seed(text: str) -> int:
@@ -103,24 +103,20 @@ def run(args) -> int:
     try:  # before the town is built
         DatasetWriter.check_target(out, overwrite=args.overwrite)
     except FileExistsError as e:
-        print(f"bevclassic synth: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     if args.window > args.town_size:
-        print(f"bevclassic synth: error: --window {args.window:g} m is larger than --town-size "
-              f"{args.town_size:g} m", file=sys.stderr)
-        return 2
+        return failed(args, f"--window {args.window:g} m is larger than --town-size "
+                      f"{args.town_size:g} m", 2)
     from ..synth.search_window import PAPER_MAX_OFFSET_M
 
     if args.window <= 2 * PAPER_MAX_OFFSET_M:  # the truth may lie +-200 m from the window centre
-        print(f"bevclassic synth: error: --window {args.window:g} m must exceed twice the paper's prior "
-              f"error of +-{PAPER_MAX_OFFSET_M:g} m (the truth would fall outside the window)", file=sys.stderr)
-        return 2
+        return failed(args, f"--window {args.window:g} m must exceed twice the paper's prior "
+                      f"error of +-{PAPER_MAX_OFFSET_M:g} m (the truth would fall outside the window)", 2)
     t0 = time.perf_counter()
     try:
         town = make_town(args.seed, size_m=args.town_size, style=args.style)
     except ValueError as e:
-        print(f"bevclassic synth: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     t_town = time.perf_counter() - t0
     if args.verbose:
         print(f"town: {len(town.roads)} roads, {args.town_size:g} m, {args.style}, built in {t_town:.1f} s",

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from .._io import check_out_file
-from . import path
+from . import failed, path
 
 
 def add_arguments(p):
@@ -84,8 +84,7 @@ def run(args) -> int:
     try:  # before training, not after it
         check_own_file(check_out_file(args.out), ours, "a model file (torch.save's archive)")
     except InputError as e:
-        print(f"bevclassic train-retriever: error: {e}", file=sys.stderr)
-        return 1
+        return failed(args, str(e), 1)
     from .._optional import require
     from ..errors import ConfigError
 
@@ -104,8 +103,7 @@ def run(args) -> int:
         if args.threads > MAX_THREADS:
             raise ConfigError(f"--threads must be at most {MAX_THREADS} (0: torch's default), got {args.threads}")
     except ConfigError as e:
-        print(f"bevclassic train-retriever: error: {e}", file=sys.stderr)
-        return 2
+        return failed(args, str(e), 2)
     from ..dataset import Dataset
     from ..learned.nets import save_model
     from ..learned.train import evaluate, train
