@@ -12,9 +12,9 @@ from bevclassic.errors import ConfigError, InputError
 from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
 from bevclassic.grid import SearchGrid
 from bevclassic.raster import CLASSES, BEVRaster, MapRaster, render_query
-from bevclassic.retrieval.correlation import CorrelationIndex, CorrelationRetriever
+from bevclassic.retrieval.correlation import CorrelationRetriever
 from bevclassic.retrieval.descriptors import DescriptorRetriever
-from bevclassic.retrieval.pyramid import PyramidIndex, PyramidRetriever
+from bevclassic.retrieval.pyramid import PyramidRetriever
 
 RETRIEVERS = {"pyramid": PyramidRetriever, "correlation": CorrelationRetriever,
               "descriptors": DescriptorRetriever}
@@ -166,19 +166,16 @@ def test_query_at_the_window_edge_uses_map_beyond_the_window(name, town, grid):
     assert res.best.cell == grid.cell_of(pose.xy) and res.best.pose.distance(pose) < 3.0
 
 
-@pytest.mark.parametrize("name,index_cls", [("pyramid", PyramidIndex), ("correlation", CorrelationIndex)])
-def test_index_save_load_round_trip(name, index_cls, town, grid, indexes, tmp_path):
+@pytest.mark.parametrize("name", ["pyramid", "correlation", "descriptors"])
+def test_index_pickle_round_trip(name, town, grid, indexes):
+    # a window index keeps in a pickle what retrieve reads (a map index is a file: mapindex.save_index)
     r, index = indexes[name]
-    path = tmp_path / f"{name}.npz"
-    index.save(path)
-    loaded = index_cls.load(path)
     again = pickle.loads(pickle.dumps(index))
     q = render_query(town, drive_poses(town, grid, 1, seed=2)[0], EgoFrame.square(100.0, 0.5))
-    a, b, c = r.retrieve(q, index), r.retrieve(q, loaded), r.retrieve(q, again)
-    for other in (b, c):
-        assert [x.cell for x in a.candidates] == [x.cell for x in other.candidates]
-        assert [x.pose for x in a.candidates] == [x.pose for x in other.candidates]
-        np.testing.assert_array_equal(a.cell_scores, other.cell_scores)
+    a, c = r.retrieve(q, index), r.retrieve(q, again)
+    assert [x.cell for x in a.candidates] == [x.cell for x in c.candidates]
+    assert [x.pose for x in a.candidates] == [x.pose for x in c.candidates]
+    np.testing.assert_array_equal(a.cell_scores, c.cell_scores)
 
 
 def test_pyramid_rerank_sharpens_the_pose(town, grid, indexes):
@@ -206,25 +203,6 @@ def test_pyramid_index_built_for_a_smaller_search_is_refused(town, grid):
     q = render_query(town, drive_poses(town, grid, 1, seed=8)[0], EgoFrame.square(100.0, 0.5))
     with pytest.raises(InputError, match="rebuild"):
         wide.retrieve(q, index)
-
-
-def test_descriptor_index_round_trip(town, grid, indexes, tmp_path):
-    r, index = indexes["descriptors"]
-    index.save(tmp_path / "d.npz")
-    loaded = type(index).load(tmp_path / "d.npz")
-    q = render_query(town, drive_poses(town, grid, 1, seed=4)[0], EgoFrame.square(100.0, 0.5))
-    a, b = r.retrieve(q, index), r.retrieve(q, loaded)
-    assert [x.cell for x in a.candidates] == [x.cell for x in b.candidates]
-    np.testing.assert_array_equal(a.cell_scores, b.cell_scores)
-
-
-def test_index_of_another_method_is_refused(indexes, tmp_path):
-    _, index = indexes["pyramid"]
-    index.save(tmp_path / "p.npz")
-    with pytest.raises(InputError, match="pyramid"):
-        CorrelationIndex.load(tmp_path / "p.npz")
-    with pytest.raises(InputError, match="not found"):
-        PyramidIndex.load(tmp_path / "missing.npz")
 
 
 @pytest.mark.parametrize("name", list(RETRIEVERS))

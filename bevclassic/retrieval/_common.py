@@ -1,4 +1,4 @@
-"""What every retriever needs: score surfaces -> cells, peaks, headings, margin, index files.
+"""What every retriever needs: score surfaces -> cells, peaks, headings, margin.
 
 A *score surface* ``(h, w)`` holds one score per candidate ego position; position
 ``(i, j)`` is the world point ``(x_min + j * res, y_max - i * res)`` of the search
@@ -6,11 +6,9 @@ window (positions sit on the window's pixel corners, both edges included).
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -21,7 +19,7 @@ from ..raster import BEVRaster
 from ..stages import Retrieval
 
 __all__ = ["Positions", "cell_pool", "top_cells", "margin_of", "nms_peaks", "heading_modes", "parabola",
-           "parabolas", "peak_offset", "save_npz", "load_npz", "valid_fraction"]
+           "parabolas", "peak_offset", "valid_fraction"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,43 +239,6 @@ def peak_offset(surface: np.ndarray, i: int, j: int) -> tuple[float, float]:
 
 def valid_fraction(query: BEVRaster) -> float:
     return float(query.valid.mean()) if query.valid.size else 0.0
-
-
-# --- index files -----------------------------------------------------------------------
-def save_npz(path: str | Path, meta: dict, arrays: dict[str, np.ndarray]) -> None:
-    """Write an index: JSON metadata plus named arrays, in one ``.npz``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {f"a_{k}": np.asarray(v) for k, v in arrays.items()}
-    payload["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    with open(path, "wb") as fh:
-        np.savez(fh, **payload)
-
-
-def load_npz(path: str | Path, method: str) -> tuple[dict, dict[str, np.ndarray]]:
-    """Read an index written by :func:`save_npz`; the method name must match."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"index file not found: {path}", file=path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
-            arrays = {k[2:]: z[k] for k in z.files if k.startswith("a_")}
-    except (ValueError, KeyError, OSError, json.JSONDecodeError) as e:
-        raise InputError(f"not a retrieval index: {e}", file=path) from e
-    if meta.get("method") != method:
-        raise InputError(f"index was built by retriever '{meta.get('method')}', not '{method}'",
-                         file=path, key="method")
-    return meta, arrays
-
-
-def grid_meta(grid: SearchGrid) -> dict[str, Any]:
-    return {"window": list(grid.window), "cells": grid.cells if isinstance(grid.cells, int) else list(grid.cells)}
-
-
-def grid_from_meta(meta: dict) -> SearchGrid:
-    cells = meta["cells"]
-    return SearchGrid(tuple(meta["window"]), int(cells) if isinstance(cells, int) else tuple(cells))
 
 
 def failed(reason: str, grid: SearchGrid) -> Retrieval:

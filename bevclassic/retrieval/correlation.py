@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -76,19 +75,6 @@ class CorrelationIndex:
         return cls(grid, tuple(s.name for s in specs), canvas.channels, canvas.frame, canvas.pad,
                    canvas.valid, rspectrum(canvas.channels, shape), rspectrum(canvas.channels ** 2, shape),
                    None if canvas.complete else rspectrum(canvas.valid, shape))
-
-    def save(self, path: str | Path) -> None:
-        meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
-                "bounds": list(self.frame.bounds), "resolution": self.frame.resolution, "pad": self.pad}
-        C.save_npz(path, meta, {"canvas": self.canvas, "valid": self.valid})
-
-    @classmethod
-    def load(cls, path: str | Path) -> "CorrelationIndex":
-        meta, arrays = C.load_npz(path, cls.method)
-        canvas = F.MapCanvas(arrays["canvas"], MapFrame(tuple(meta["bounds"]), meta["resolution"]),
-                             int(meta["pad"]), arrays["valid"])
-        specs = [F.ChannelSpec(n, (), False, 1.0) for n in meta["channels"]]
-        return cls.build(C.grid_from_meta(meta["grid"]), specs, canvas)
 
 
 def build_candidates(entries, cell_scores: np.ndarray, *, max_candidates: int, debug: dict) -> Retrieval:

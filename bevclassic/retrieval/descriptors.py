@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -113,22 +112,6 @@ class DescriptorIndex:
         axes = (3, 4)
         return cls(grid, tuple(channels), coef, positions, mag.mean(axes).astype(np.float32),
                    np.maximum(mag.std(axes), 1e-6).astype(np.float32))
-
-    def save(self, path: str | Path) -> None:
-        p = self.positions
-        meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
-                "origin": list(p.origin), "resolution": p.resolution}
-        C.save_npz(path, meta, {"coef": self.coef})
-
-    @classmethod
-    def load(cls, path: str | Path) -> "DescriptorIndex":
-        meta, a = C.load_npz(path, cls.method)
-        grid = C.grid_from_meta(meta["grid"])
-        pos = C.Positions.of(grid, meta["resolution"], tuple(meta["origin"]))
-        coef = a["coef"]
-        if coef.shape[3:] != pos.shape:  # cells mode keeps only the cell centres
-            pos = _cell_centre_positions(grid, coef.shape[3:])
-        return cls.build(grid, meta["channels"], coef, pos)
 
 
 def _cell_centre_positions(grid: SearchGrid, shape) -> C.Positions:

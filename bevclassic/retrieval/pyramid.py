@@ -56,7 +56,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -167,26 +166,6 @@ class PyramidIndex:
         if level == "coarse":
             return C.Positions.of_canvas(self.grid, self.coarse_frame, self.coarse_pad)
         return getattr(self, level).positions(self.grid)
-
-    def save(self, path: str | Path) -> None:
-        meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
-                "coarse_bounds": list(self.coarse_frame.bounds), "coarse_res": self.coarse_frame.resolution,
-                "coarse_pad": self.coarse_pad, "fine": self.fine.meta(), "final": self.final.meta()}
-        C.save_npz(path, meta, {"coarse": self.coarse, "fine": self.fine.channels, "fine_valid": self.fine.valid,
-                                "final": self.final.channels, "final_valid": self.final.valid})
-
-    @classmethod
-    def load(cls, path: str | Path) -> "PyramidIndex":
-        meta, a = C.load_npz(path, cls.method)
-        try:
-            fine = LocalCanvas.from_meta(meta["fine"], a["fine"], a["fine_valid"])
-            final = LocalCanvas.from_meta(meta["final"], a["final"], a["final_valid"])
-        except KeyError as e:
-            raise InputError(f"pyramid index lacks {e}: written by an older version, rebuild it with prepare()",
-                             file=path, key=str(e.args[0])) from e
-        return cls.build(C.grid_from_meta(meta["grid"]), meta["channels"], a["coarse"],
-                         MapFrame(tuple(meta["coarse_bounds"]), meta["coarse_res"]), int(meta["coarse_pad"]),
-                         fine, final)
 
 
 @dataclass(frozen=True, eq=False)
