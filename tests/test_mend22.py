@@ -99,3 +99,27 @@ def test_no_cli_command_formats_its_error_by_hand():
                for i, line in enumerate(p.read_text().splitlines(), 1)
                if re.search(r'print\(f?"bevclassic [a-z_-]+: error:', line)]
     assert by_hand == []
+
+
+# --- #20: one margin formula behind Retrieval.margin -----------------------------------------------------
+def test_learned_retriever_reports_the_margin_every_retriever_does():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from bevclassic.grid import SearchGrid
+    from bevclassic.learned.retriever import LearnedIndex, LearnedRetriever
+
+    grid = SearchGrid((0.0, 0.0, 40.0, 40.0), 4)
+    logits = np.full((4, 4), -5.0)
+    logits[0, 0], logits[0, 1], logits[3, 3] = 2.0, 1.5, 1.0  # (0, 1) is inside the best cell's 3x3 block
+    r = LearnedRetriever.__new__(LearnedRetriever)  # no model file: the network's logits are given
+    r.config = SimpleNamespace(candidates=3)
+    r.logits = lambda query, index: logits
+    out = r.retrieve(SimpleNamespace(valid=np.ones((2, 2), bool)), LearnedIndex(grid, None))
+    p = np.exp(logits - logits.max())
+    p /= p.sum()
+    assert out.best.cell == (0, 0)
+    # (best - best outside the 3x3 block) / best, as retrieval._common.margin_of (the plain difference is 0.32)
+    assert out.margin == pytest.approx((p[0, 0] - p[3, 3]) / p[0, 0], rel=1e-9)
+    assert out.margin == pytest.approx(1 - np.exp(-1.0))

@@ -18,13 +18,14 @@ from ..errors import ConfigError, InputError
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
+from ..retrieval._common import margin_of
 from ..stages import Candidate, Retrieval
 
 #: most torch CPU threads (here and ``train-retriever --threads``): 10000 threads on 2 cores took one epoch
 #: 76 s where 1 thread takes 0.05 s
 MAX_THREADS = 256
 
-__all__ = ["LearnedRetriever", "LearnedIndex", "margin_of"]
+__all__ = ["LearnedRetriever", "LearnedIndex"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,16 +40,6 @@ class LearnedIndex:
 
     grid: SearchGrid
     tokens: Any
-
-
-def margin_of(scores: np.ndarray, best: tuple[int, int]) -> float:
-    """Best minus the highest score outside the best cell's 3x3 block (scores are
-    probabilities, so the margin is in [0, 1])."""
-    outside = scores.copy()
-    outside[max(0, best[0] - 1):best[0] + 2, max(0, best[1] - 1):best[1] + 2] = -np.inf
-    second = outside.max() if np.isfinite(outside).any() else 0.0
-    second = 0.0 if not np.isfinite(second) else second
-    return float(np.clip(scores[best] - second, 0.0, 1.0))
 
 
 @register("retriever", "learned")
@@ -170,5 +161,6 @@ class LearnedRetriever:
         order = np.argsort(-logits, axis=None, kind="stable")[: self.config.candidates]
         cands = tuple(Candidate((int(i // grid.cols), int(i % grid.cols)), float(probs.flat[i])) for i in order)
         best = cands[0].cell
+        # the margin every retriever reports (Retrieval.margin), relative to the best cell's probability
         return Retrieval(cands, probs.astype(np.float64), margin_of(probs, best), True, "",
                          {"logits": logits})
