@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry import grid_steps
 from ..raster import MARKING_CLASSES
 from . import _features as F
 
@@ -427,10 +428,9 @@ def build_places(canvas: F.MapCanvas, specs, *, radius_m: float, rings: int, har
     x0, y0, x1, y1 = map_bounds
     # canvas pixel corners that are places; the kernel centred on corner (i, j) covers pixels
     # i - S/2 .. i + S/2 - 1, i.e. entry (i + S/2 - 1, j + S/2 - 1) of a full convolution
-    j0 = int(math.ceil((x0 - bx0) / res - 1e-6))
-    i0 = int(math.ceil((by1 - y1) / res - 1e-6))
-    jj = np.arange(j0, int(math.floor((x1 - bx0) / res + 1e-6)) + 1, step)
-    ii = np.arange(i0, int(math.floor((by1 - y0) / res + 1e-6)) + 1, step)
+    j0, i0 = grid_steps(x0, bx0, res, "up"), grid_steps(by1, y1, res, "up")
+    jj = np.arange(j0, grid_steps(x1, bx0, res, "down") + 1, step)
+    ii = np.arange(i0, grid_steps(by1, y0, res, "down") + 1, step)
     half = size // 2
     sel = np.ix_(ii + half - 1, jj + half - 1)
     H, W = canvas.valid.shape

@@ -62,7 +62,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from ..config import check_options, option
 from ..errors import InputError
-from ..geometry import MapFrame
+from ..geometry import MapFrame, grid_steps
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -1034,10 +1034,9 @@ def _window_slice(level: LocalCanvas, grid: SearchGrid, half: int, extra: int) -
     bx0, _, _, by1 = level.frame.bounds
     x0, y0, x1, y1 = grid.window
     # lattice index (from the canvas corner) of the first position inside the window
-    j0 = int(math.ceil((x0 - bx0) / res - 1e-6))
-    i0 = int(math.ceil((by1 - y1) / res - 1e-6))
-    h = int(math.floor((by1 - i0 * res - y0) / res + 1e-6)) + 1
-    w = int(math.floor((x1 - bx0 - j0 * res) / res + 1e-6)) + 1
+    j0, i0 = grid_steps(x0, bx0, res, "up"), grid_steps(by1, y1, res, "up")
+    h = grid_steps(by1 - i0 * res, y0, res, "down") + 1
+    w = grid_steps(x1 - bx0, j0 * res, res, "down") + 1
     pad = half + extra
     r0, c0 = i0 - pad, j0 - pad
     r1, c1 = i0 + h - 1 + pad, j0 + w - 1 + pad  # as a per-window canvas: positions - 1 + 2 pad
