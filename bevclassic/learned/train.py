@@ -11,7 +11,6 @@ what happens.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -403,8 +402,3 @@ def evaluate(model: CrossAttentionRetriever, dataset: Dataset, *, config: TrainC
 def _hits3x3(pred, tgt, cols: int) -> int:
     """How many flat cell indices (row-major, ``cols`` per row) lie in the target's 3x3 block."""
     return int(((pred // cols - tgt // cols).abs().le(1) & (pred % cols - tgt % cols).abs().le(1)).sum())
-
-
-def config_with(config: TrainConfig, **model_overrides) -> TrainConfig:
-    """A copy of ``config`` with some :class:`ModelConfig` fields replaced."""
-    return dataclasses.replace(config, model=dataclasses.replace(config.model, **model_overrides))
