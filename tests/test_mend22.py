@@ -92,12 +92,9 @@ def test_no_cli_command_formats_its_error_by_hand():
 
     import bevclassic.cli as cli
 
-    # `dataset` keeps its own prints: its prefix names the subcommand ("bevclassic dataset from-map:"),
-    # which failed() does not (eval/results/mend22_notes.md)
-    by_hand = [f"{p.name}:{i}" for p in sorted(Path(cli.__file__).parent.glob("*.py"))
-               if p.name not in ("__init__.py", "dataset.py")
+    by_hand = [f"{p.name}:{i}" for p in sorted(Path(cli.__file__).parent.glob("*.py")) if p.name != "__init__.py"
                for i, line in enumerate(p.read_text().splitlines(), 1)
-               if re.search(r'print\(f?"bevclassic [a-z_-]+: error:', line)]
+               if re.search(r'print\(f?"bevclassic [^"]*error:', line)]
     assert by_hand == []
 
 
@@ -123,3 +120,15 @@ def test_learned_retriever_reports_the_margin_every_retriever_does():
     # (best - best outside the 3x3 block) / best, as retrieval._common.margin_of (the plain difference is 0.32)
     assert out.margin == pytest.approx((p[0, 0] - p[3, 3]) / p[0, 0], rel=1e-9)
     assert out.margin == pytest.approx(1 - np.exp(-1.0))
+
+
+def test_dataset_subcommand_failure_keeps_its_subcommand_prefix(tmp_path, capsys):
+    from pathlib import Path
+
+    from bevclassic.cli import main
+
+    demo = Path(__file__).resolve().parents[1] / "maps" / "demo_town.geojson"
+    assert main(["dataset", "from-map", str(demo), "--samples", "1", "--res", "0.3", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bevclassic dataset from-map: error: --res 0.3: the 100 m BEV query is not a whole number")
+    assert not (tmp_path / "d").exists()

@@ -225,10 +225,11 @@ def print_json(obj, **dumps) -> None:
                 signal.raise_signal(pending[0])
 
 
-def failed(args, message: str, code: int) -> int:
+def failed(args, message: str, code: int, *, command: str | None = None) -> int:
     """Say a command's failure on stderr and, for ``--json``, as the one JSON object on stdout
-    (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way)."""
-    print(f"bevclassic {args.command}: error: {message}", file=sys.stderr)
+    (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way). ``command``:
+    the name the message starts with when it is more than ``args.command`` (a subcommand: "dataset from-map")."""
+    print(f"bevclassic {command or args.command}: error: {message}", file=sys.stderr)
     if getattr(args, "json", False) and args.command == "validate":  # its report's own shape: one object either way
         print_json({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2)
     elif getattr(args, "json", False):

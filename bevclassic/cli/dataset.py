@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 import time
 
-from . import non_negative_int, path, positive_int
+from . import failed, non_negative_int, path, positive_int
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
 MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
@@ -88,6 +88,11 @@ def _name_too_long(args) -> str | None:
             f"{limit} bytes a file name may have in {folder}; give a shorter --name")
 
 
+def _command(args) -> str:
+    """The name a failure of this command starts with: its subcommand's ("dataset from-map")."""
+    return f"{args.command} {args.dataset_command}"
+
+
 def run(args) -> int:
     from tqdm import tqdm
 
@@ -101,9 +106,8 @@ def run(args) -> int:
     try:  # the builders' queries (QUERY_M): checked before reading the map, not a traceback after it
         EgoFrame.square(QUERY_M, args.res)
     except ValueError:
-        print(f"bevclassic dataset {args.dataset_command}: error: --res {args.res:g}: the {QUERY_M:g} m BEV query is "
-              f"not a whole number of {args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", file=sys.stderr)
-        return 2
+        return failed(args, f"--res {args.res:g}: the {QUERY_M:g} m BEV query is not a whole number of "
+                      f"{args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", 2, command=_command(args))
     from ..dataset import DatasetWriter
 
     from .._io import check_out_dir
@@ -113,8 +117,7 @@ def run(args) -> int:
         check_out_dir(args.out)
         DatasetWriter.check_target(args.out, overwrite=args.overwrite)
     except (FileExistsError, InputError) as e:
-        print(f"bevclassic dataset {args.dataset_command}: error: {e}", file=sys.stderr)
-        return 1
+        return failed(args, str(e), 1, command=_command(args))
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
         if args.dataset_command == "nuscenes":
@@ -135,12 +138,10 @@ def run(args) -> int:
                 try:
                     inner_file_name(args.name, "--name")
                 except ValueError as e:
-                    print(f"bevclassic dataset from-map: error: {e}", file=sys.stderr)
-                    return 2
+                    return failed(args, str(e), 2, command=_command(args))
             too_long = _name_too_long(args)
             if too_long:
-                print(f"bevclassic dataset from-map: error: {too_long}", file=sys.stderr)
-                return 2
+                return failed(args, too_long, 2, command=_command(args))
             vmap = read_vector_map(args.map, args.format)
             if vmap.repairs:
                 print(f"{len(vmap.repairs)} geometry repair(s) in {args.map} (see from_map.json)", file=sys.stderr)
