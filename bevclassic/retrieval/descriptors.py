@@ -24,11 +24,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import scipy.fft as sfft
 
 from ..config import check_options, option
 from ..grid import SearchGrid
@@ -37,7 +35,7 @@ from ..registry import register
 from ..stages import Retrieval
 from . import _common as C
 from . import _features as F
-from .correlation import build_candidates, default_channels
+from .correlation import MAX_EDGE_SIGMA_M, build_candidates, default_channels
 
 #: most rings and circular harmonics: the index holds rings x (harmonics + 1) complex planes per channel and
 #: position, and the dense build twice that over the window (rings=100000 asked 6.9 GiB, harmonics=10^6 103 GiB);
@@ -115,22 +113,6 @@ class DescriptorIndex:
         return cls(grid, tuple(channels), coef, positions, mag.mean(axes).astype(np.float32),
                    np.maximum(mag.std(axes), 1e-6).astype(np.float32))
 
-    def save(self, path: str | Path) -> None:
-        p = self.positions
-        meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
-                "origin": list(p.origin), "resolution": p.resolution}
-        C.save_npz(path, meta, {"coef": self.coef})
-
-    @classmethod
-    def load(cls, path: str | Path) -> "DescriptorIndex":
-        meta, a = C.load_npz(path, cls.method)
-        grid = C.grid_from_meta(meta["grid"])
-        pos = C.Positions.of(grid, meta["resolution"], tuple(meta["origin"]))
-        coef = a["coef"]
-        if coef.shape[3:] != pos.shape:  # cells mode keeps only the cell centres
-            pos = _cell_centre_positions(grid, coef.shape[3:])
-        return cls.build(grid, meta["channels"], coef, pos)
-
 
 def _cell_centre_positions(grid: SearchGrid, shape) -> C.Positions:
     rows, cols = grid.shape
@@ -153,9 +135,9 @@ class DescriptorRetriever:
         harmonics: int = option(3, ge=0, le=MAX_HARMONICS)
         radius_m: float = option(48.0, gt=0.0)
         channels: dict[str, float] = field(default_factory=default_channels)
-        edge_sigma_m: float = 1.0
+        edge_sigma_m: float = option(1.0, ge=0, le=MAX_EDGE_SIGMA_M)
         #: rings observed less than this fraction are left out of the comparison
-        min_ring_coverage: float = 0.5
+        min_ring_coverage: float = option(0.5, ge=0.0, le=1.0)
         min_valid_fraction: float = 0.02
         max_candidates: int = 10
         headings_per_candidate: int = 3
@@ -172,6 +154,8 @@ class DescriptorRetriever:
         self.specs = F.parse_channels(self.config.channels, where="retriever[descriptors].channels")
 
     def prepare(self, window: MapRaster, grid: SearchGrid) -> DescriptorIndex:
+        import scipy.fft as sfft
+
         cfg = self.config
         size = F.template_size(cfg.resolution, cfg.radius_m)
         canvas = F.map_canvas(window, grid.window, self.specs, resolution=cfg.resolution,

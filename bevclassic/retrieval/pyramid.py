@@ -56,14 +56,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from ..config import check_options, option
 from ..errors import InputError
-from ..geometry import MapFrame
+from ..geometry import MapFrame, grid_steps
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -167,26 +166,6 @@ class PyramidIndex:
         if level == "coarse":
             return C.Positions.of_canvas(self.grid, self.coarse_frame, self.coarse_pad)
         return getattr(self, level).positions(self.grid)
-
-    def save(self, path: str | Path) -> None:
-        meta = {"method": self.method, "grid": C.grid_meta(self.grid), "channels": list(self.channels),
-                "coarse_bounds": list(self.coarse_frame.bounds), "coarse_res": self.coarse_frame.resolution,
-                "coarse_pad": self.coarse_pad, "fine": self.fine.meta(), "final": self.final.meta()}
-        C.save_npz(path, meta, {"coarse": self.coarse, "fine": self.fine.channels, "fine_valid": self.fine.valid,
-                                "final": self.final.channels, "final_valid": self.final.valid})
-
-    @classmethod
-    def load(cls, path: str | Path) -> "PyramidIndex":
-        meta, a = C.load_npz(path, cls.method)
-        try:
-            fine = LocalCanvas.from_meta(meta["fine"], a["fine"], a["fine_valid"])
-            final = LocalCanvas.from_meta(meta["final"], a["final"], a["final_valid"])
-        except KeyError as e:
-            raise InputError(f"pyramid index lacks {e}: written by an older version, rebuild it with prepare()",
-                             file=path, key=str(e.args[0])) from e
-        return cls.build(C.grid_from_meta(meta["grid"]), meta["channels"], a["coarse"],
-                         MapFrame(tuple(meta["coarse_bounds"]), meta["coarse_res"]), int(meta["coarse_pad"]),
-                         fine, final)
 
 
 @dataclass(frozen=True, eq=False)
@@ -304,8 +283,9 @@ class PyramidRetriever:
         final_edge_sigma_m: float = option(1.5, ge=0, le=MAX_EDGE_SIGMA_M)
         #: when the fine stage's margin is at least this already, only the best
         #: ``final_places_confident`` places are searched again (0: none; it still sharpens
-        #: the pose, which decides the cell near a cell boundary)
-        final_skip_margin: float = 0.15
+        #: the pose, which decides the cell near a cell boundary); a margin is in [0, 1], and
+        #: ``final_places_confident = final_places`` searches them all again whatever the margin
+        final_skip_margin: float = option(0.15, ge=0.0, le=1.0)
         final_places_confident: int = 1
         channels: dict[str, float] = field(default_factory=default_channels)
         #: boundary softening at the fine level (sharp: it ranks the final hypotheses)
@@ -317,7 +297,7 @@ class PyramidRetriever:
         #: query pixels per template pixel (per axis) when rotating; 2 is smoother, slower
         supersample: int = 1
         #: floor of the local map spread in the coarse whitening (avoids amplifying noise)
-        whiten_floor: float = 0.05
+        whiten_floor: float = option(0.05, gt=0.0)
         #: marking-only channels are correlated within the query's farthest observed
         #: marking plus this margin (perception sees paint only near the car); < 0: whole disc
         marking_margin_m: float = 4.0
@@ -361,7 +341,7 @@ class PyramidRetriever:
         #: less often than the two together (eval/results/city_scale_notes.md, "Session 10, rank6")
         place_prior_weight: float = option(0.3, ge=0.0)
         #: query rings observed less than this fraction end the descriptor
-        place_min_coverage: float = 0.5
+        place_min_coverage: float = option(0.5, gt=0.0, le=1.0)
         #: marking-only channels are described too, over their first ``place_marking_rings``
         #: rings (perception sees paint only near the car; 0: not described)
         place_marking_rings: int = option(2, ge=0)
@@ -421,8 +401,6 @@ class PyramidRetriever:
             for name in ("place_rescore_m", "place_refine_search_m"):
                 if getattr(self, name) > reach:
                     raise ValueError(f"{name} must not exceed the fine level's search")
-            if self.place_search_m < 0 or not 0 < self.place_min_coverage <= 1:
-                raise ValueError("place_search_m must be >= 0 and place_min_coverage in (0, 1]")
             if self.place_headings > self.coarse_rotations:
                 raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
                                  f"got {self.place_headings}")
@@ -1056,10 +1034,9 @@ def _window_slice(level: LocalCanvas, grid: SearchGrid, half: int, extra: int) -
     bx0, _, _, by1 = level.frame.bounds
     x0, y0, x1, y1 = grid.window
     # lattice index (from the canvas corner) of the first position inside the window
-    j0 = int(math.ceil((x0 - bx0) / res - 1e-6))
-    i0 = int(math.ceil((by1 - y1) / res - 1e-6))
-    h = int(math.floor((by1 - i0 * res - y0) / res + 1e-6)) + 1
-    w = int(math.floor((x1 - bx0 - j0 * res) / res + 1e-6)) + 1
+    j0, i0 = grid_steps(x0, bx0, res, "up"), grid_steps(by1, y1, res, "up")
+    h = grid_steps(by1 - i0 * res, y0, res, "down") + 1
+    w = grid_steps(x1 - bx0, j0 * res, res, "down") + 1
     pad = half + extra
     r0, c0 = i0 - pad, j0 - pad
     r1, c1 = i0 + h - 1 + pad, j0 + w - 1 + pad  # as a per-window canvas: positions - 1 + 2 pad
