@@ -156,7 +156,9 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     localizer : Localizer, optional
         Reuse one across calls: its stages are built once, and the index of the map is kept for the next
         call with the same map (the retriever indexes the whole map, as ``bevclassic eval`` does, so a
-        call with a new localizer on a city-sized map spends most of its time on that index).
+        call with a new localizer on a city-sized map spends most of its time and memory on that index:
+        a 3 km town about 6 s and 1.1 GB; crop the map to the window plus a few hundred metres to
+        spend less, with the answer then that of a dataset of the crop).
 
     Returns
     -------
