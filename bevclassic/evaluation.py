@@ -725,17 +725,37 @@ def preset_changes(label: str, cfg: Mapping) -> list[str]:
         return []
     out: list[str] = []
 
-    def walk(a, b, key: str) -> None:
+    def full(mapping):
+        """The configuration with every stage's options filled with their defaults: an option set to its
+        default is no change (a preset's stages keep only the options it sets)."""
+        from . import registry
+        from .config import from_mapping, to_mapping
+
+        mapping = dict(mapping)
+        for kind in registry.KINDS:
+            stage = mapping.get(kind)
+            if isinstance(stage, Mapping) and isinstance(stage.get("name"), str):
+                try:
+                    cls = registry.get(kind, stage["name"]).cls.Config
+                    opts = to_mapping(from_mapping(cls, stage.get("options") or {}, where=f"{kind}[{stage['name']}]"))
+                except ConfigError:  # a stage this tree cannot build: compared as written
+                    continue
+                mapping[kind] = {**stage, "options": opts}
+        return mapping
+
+    def walk(a, b, given, key: str) -> None:
+        # a and b filled with defaults are compared; a change is said as the run's config spells it (given)
         if isinstance(a, Mapping) and isinstance(b, Mapping):
             if a.get("name", b.get("name")) != b.get("name"):  # another stage: its name says it
                 out.append(f"{key}.name={b.get('name')}")
                 return
+            given = given if isinstance(given, Mapping) else {}
             for k in sorted(set(a) | set(b), key=str):
-                walk(a.get(k), b.get(k), f"{key}.{k}" if key else str(k))
+                walk(a.get(k), b.get(k), given.get(k, b.get(k)), f"{key}.{k}" if key else str(k))
         elif a != b:
-            out.append(f"{key}={b if isinstance(b, str) else json.dumps(b)}")
+            out.append(f"{key}={given if isinstance(given, str) else json.dumps(given)}")
 
-    walk(base, cfg, "")
+    walk(full(base), full(cfg), cfg, "")
     return out
 
 

@@ -149,3 +149,13 @@ def test_a_prediction_line_keeps_p_2m_unrounded_so_thresholds_decide_as_the_loca
                              hypotheses=())
     line = to_prediction("s", result, time_s=0.1, cpu_s=0.1)
     assert line.p_2m == 0.89996 and not line.p_2m >= 0.9
+
+
+def test_an_option_set_to_its_default_is_no_change_from_the_preset():
+    """`--set retriever.options.place_search_min_km2=1` (the default) was listed as a change from `fast`
+    (review22b)."""
+    from bevclassic.evaluation import preset_changes
+
+    assert preset_changes(*resolve("fast", {"retriever.options.place_search_min_km2": 1})) == []
+    assert preset_changes(*resolve("fast", {"aligner.options.corridor_reach_m": 60})) == [
+        "aligner.options.corridor_reach_m=60"]
