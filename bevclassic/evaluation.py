@@ -385,18 +385,10 @@ def _check_config(out: Path, record: dict) -> list[str]:
             record = dict(record, earlier_versions=list(old.get("earlier_versions") or []) + [before])
         elif old is not None and old.get("earlier_versions"):
             record = dict(record, earlier_versions=old["earlier_versions"])
-        if old is not None and old.get("foreign_lines"):  # _record_foreign_lines: the folder's first eval's
+        if old is not None and old.get("foreign_lines"):  # the folder's first eval's mark (evaluate)
             record = dict(record, foreign_lines=True)
     atomic_write_text(path, json.dumps(record, indent=2, allow_nan=False) + "\n")
     return notes
-
-
-def _record_foreign_lines(out: Path) -> None:
-    """Mark the run folder's config.json: its first eval took prediction lines another tool wrote (kept by
-    :func:`_check_config` on every later call)."""
-    path = out / CONFIG_FILE
-    record = json.loads(path.read_text(encoding="utf-8"))
-    atomic_write_text(path, json.dumps({**record, "foreign_lines": True}, indent=2, allow_nan=False) + "\n")
 
 
 def _has_foreign_lines(out: Path) -> bool:
@@ -596,11 +588,15 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         # metrics.json of this call carries the same id: an earlier call's metrics (and report) beside this
         # call's config.json, or a call stopped while it drew its plots, did read as a finished run
         call = {"id": uuid.uuid4().hex[:16], "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        for text in _check_config(out, {"preset": label, "localizer": cfg, "call": call,
-                                        "dataset": str(Path(dataset_dir).resolve()), "limit": limit,
-                                        "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}):
-            tell(text)
         pred_path = out / PREDICTIONS_FILE
+        record = {"preset": label, "localizer": cfg, "call": call, "dataset": str(Path(dataset_dir).resolve()),
+                  "limit": limit, "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}
+        if foreign and pred_path.is_file() and pred_path.stat().st_size > 0:
+            # marked in the same write as the config: a first call stopped before it read those lines (a bad
+            # line, a Ctrl-C) left a config.json without the mark, and later calls scored them as this preset's
+            record["foreign_lines"] = True
+        for text in _check_config(out, record):
+            tell(text)
         wanted = {s.id for s in samples}
         digests = {s.id: ds.digest(s) for s in samples}
         retry: set[str] = set()
@@ -615,8 +611,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                      f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
             if foreign:
                 taken = sum(1 for k, p in earlier.items() if k in wanted and DIGEST_KEY not in p.extra)
-                if taken:  # recorded: the report and eval-compare say it on every later call too
-                    _record_foreign_lines(out)
+                if taken:  # recorded (config.json): the report and eval-compare say it on every later call too
                     tell(f"{taken} line(s) of {PREDICTIONS_FILE} were there before this run (the folder had no "
                          f"{CONFIG_FILE}): scored as they are, as if localized by preset {label!r} (the report and "
                          f"{CONFIG_FILE} name this run's config, not what wrote them)")

@@ -159,3 +159,27 @@ def test_an_option_set_to_its_default_is_no_change_from_the_preset():
     assert preset_changes(*resolve("fast", {"retriever.options.place_search_min_km2": 1})) == []
     assert preset_changes(*resolve("fast", {"aligner.options.corridor_reach_m": 60})) == [
         "aligner.options.corridor_reach_m=60"]
+
+
+def test_another_tool_s_lines_stay_marked_when_the_first_eval_stops_on_one_of_them(noisy_town, tmp_path):
+    """The folder's first eval wrote config.json, then stopped on a bad line of the other tool's file before it
+    recorded the mark: every later call scored those lines as the preset's without a word (review22b)."""
+    import json
+
+    import bevclassic as bc
+    from bevclassic.errors import BevError
+
+    ds = noisy_town
+    out = tmp_path / "fr"
+    out.mkdir()
+    s0, s1 = ds.samples[:2]
+    good = {"id": s0.id, "pose": s0.pose.to_dict(), "ok": True}
+    bad = {"id": s1.id, "pose": {"x": "oops", "y": 1, "yaw": 0}, "ok": True}
+    (out / "predictions.jsonl").write_text(json.dumps(good) + "\n" + json.dumps(bad) + "\n")
+    with pytest.raises(BevError):
+        bc.evaluate(ds.root, out, plots=False)
+    fixed = dict(bad, pose=s1.pose.to_dict())
+    (out / "predictions.jsonl").write_text(json.dumps(good) + "\n" + json.dumps(fixed) + "\n")
+    run = bc.evaluate(ds.root, out, plots=False)
+    assert run.metrics["foreign_lines"] == 2
+    assert "another tool" in (out / "report.md").read_text()
