@@ -9,15 +9,13 @@ from bevclassic.config import ConfigError, from_mapping
 
 # float options whose sign or size carries meaning, so "a finite number" is their range: a negative
 # marking_margin_m / min_channel_area_m2 switches the marking disc / structure test off, a negative
-# place_search_min_km2 the place search; the correlation aligner's seed_margin and min_confidence are
-# in alignment/correlation.py, outside this helper's files (eval/results/mend22_notes.md)
-UNBOUNDED_ON_PURPOSE = {"channels", "marking_margin_m", "min_channel_area_m2", "place_search_min_km2",
-                        "seed_margin", "min_confidence"}
+# place_search_min_km2 the place search
+UNBOUNDED_ON_PURPOSE = {"channels", "marking_margin_m", "min_channel_area_m2", "place_search_min_km2"}
 
 
 @pytest.mark.parametrize("kind, name", [("retriever", "pyramid"), ("retriever", "correlation"),
                                         ("retriever", "descriptors"), ("aligner", "orb"), ("aligner", "sift"),
-                                        ("aligner", "akaze"), ("aligner", "ecc")])
+                                        ("aligner", "akaze"), ("aligner", "ecc"), ("aligner", "correlation")])
 def test_every_float_option_has_a_range(kind, name):
     (entry,) = [d for d in registry.describe(kind) if d["name"] == name]
     unbounded = [k for k, v in entry["ranges"].items()

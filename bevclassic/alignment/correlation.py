@@ -684,7 +684,7 @@ class CorrelationAligner:
         seed_radius_m: float = 5.0
         #: that basin stays the answer unless another hypothesis beats it at the last level
         #: by more than this NCC (0 = the best last-level score wins; eval/results/fine_notes.md)
-        seed_margin: float = 0.03
+        seed_margin: float = option(0.03, ge=0.0, le=1.0)
         #: +- position window of each finer level around the previous estimate, metres
         #: (4 / 1.5 m lost along-road slides of 2-20 m whose true basin was a few metres
         #: away; the last level's FFT costs little more for a wider window)
@@ -727,7 +727,7 @@ class CorrelationAligner:
         #: decline queries with less observed area than this fraction
         min_valid_fraction: float = 0.05
         #: decline answers below this confidence (0 = return every answer, flagged by confidence)
-        min_confidence: float = 0.0
+        min_confidence: float = option(0.0, ge=0.0, le=1.0)
         #: also sweep +-seed_span_deg around each seed's reverse heading at level 0 (a coarse
         #: pose matched 180 deg turned has no seed near the truth); off by default, as measured
         #: in eval/results/fine.md
@@ -783,8 +783,6 @@ class CorrelationAligner:
                                      f"+-half of level i-1's step)")
             if self.shared_window_m < 0:
                 raise ValueError(f"shared_window_m must be >= 0, got {self.shared_window_m}")
-            if not 0.0 <= self.seed_margin <= 1.0:
-                raise ValueError(f"seed_margin must be in [0, 1], got {self.seed_margin}")
             if self.marking_reach not in ("valid", "seen"):
                 raise ValueError(f"marking_reach must be 'valid' or 'seen', got {self.marking_reach!r}")
             if self.marking_reach == "seen" and self.refine_variance != "shared":
