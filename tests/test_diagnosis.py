@@ -12,26 +12,15 @@ from bevclassic.geometry import Pose2D
 from bevclassic.grid import SearchGrid
 from bevclassic.localizer import Localizer
 from bevclassic.presets import resolve
-from bevclassic.raster import MapRaster, render_query
+from bevclassic.raster import render_query
 from bevclassic.stages import SensorInput
 
 
 @pytest.fixture(scope="module")
 def junction():
-    from bevclassic.synth import make_town, sample_drive_pose
+    from conftest import junction_window
 
-    town = make_town(41, size_m=600.0)
-    rng = np.random.default_rng(7)
-    for _ in range(200):
-        p = sample_drive_pose(town, rng, margin_m=80.0)
-        q = render_query(town.map, p)
-        frac = q.layers.reshape(len(q.classes), -1).mean(axis=1)
-        if frac[q.classes.index("drivable_area")] > 0.12 and frac[q.classes.index("ped_crossing")] > 0.002:
-            break
-    x0 = min(max(round((p.x + 60.0 - 250.0) * 2) / 2, town.bounds[0]), town.bounds[2] - 500.0)
-    y0 = min(max(round((p.y - 80.0 - 250.0) * 2) / 2, town.bounds[1]), town.bounds[3] - 500.0)
-    win = (x0, y0, x0 + 500.0, y0 + 500.0)
-    window, grid = town.map.crop(win), SearchGrid(win, 10)
+    p, window, grid = junction_window()
     loc = Localizer(resolve("fast")[1])
     query = render_query(window, p)
     result = loc.localize(SensorInput({}, {}, query=query), window, grid)
@@ -132,21 +121,10 @@ def test_fine_loss_labels_each_way_the_fine_stage_loses_a_truth_it_had_in_its_bl
 def test_a_look_alike_twin_the_answer_took_is_a_coarse_loss_at_a_tie(junction):
     """The junction's neighbourhood copied into another block of the window: against the copy the
     answer did not take, the verdict is a coarse loss whose cell ties the best one's score."""
+    from conftest import with_twin
+
     pose, window, grid, loc, query, result = junction
-    lay = window.layers.copy()
-    f = window.frame
-    r0, c0 = f.rowcol(np.array([[pose.x - 80.0, pose.y + 80.0]]))[0]
-    n = int(round(160.0 / f.resolution))
-    H, W = f.shape
-    for dr, dc in ((460, 0), (-460, 0), (0, 460), (0, -460), (340, 0), (-340, 0), (0, 340), (0, -340)):
-        if 0 <= r0 + dr and r0 + dr + n <= H and 0 <= c0 + dc and c0 + dc + n <= W and 0 <= r0 and r0 + n <= H \
-                and 0 <= c0 and c0 + n <= W:
-            break
-    else:
-        pytest.fail("no room for the twin in the window")
-    lay[:, r0 + dr:r0 + dr + n, c0 + dc:c0 + dc + n] = lay[:, r0:r0 + n, c0:c0 + n]
-    twin = Pose2D(pose.x + dc * f.resolution, pose.y - dr * f.resolution, pose.yaw)
-    twins = MapRaster(lay, window.classes, f)
+    twin, twins = with_twin(pose, window)
     r = loc.localize(SensorInput({}, {}, query=render_query(twins, pose)), twins, grid)
     answer, other = (pose, twin) if r.pose.distance(pose) < r.pose.distance(twin) else (twin, pose)
     assert window_search_verdict(r, answer, grid)["stage"] == "found"

@@ -132,20 +132,9 @@ def test_straight_road_gets_low_p_2m_and_an_along_road_hypothesis():
 
 @pytest.fixture(scope="module")
 def junction():
-    from bevclassic.synth import make_town, sample_drive_pose
+    from conftest import junction_window
 
-    town = make_town(41, size_m=600.0)
-    rng = np.random.default_rng(7)
-    for _ in range(200):
-        p = sample_drive_pose(town, rng, margin_m=80.0)
-        q = render_query(town.map, p)
-        frac = q.layers.reshape(len(q.classes), -1).mean(axis=1)
-        if frac[q.classes.index("drivable_area")] > 0.12 and frac[q.classes.index("ped_crossing")] > 0.002:
-            break
-    x0 = min(max(round((p.x + 60.0 - 250.0) * 2) / 2, town.bounds[0]), town.bounds[2] - 500.0)
-    y0 = min(max(round((p.y - 80.0 - 250.0) * 2) / 2, town.bounds[1]), town.bounds[3] - 500.0)
-    win = (x0, y0, x0 + 500.0, y0 + 500.0)
-    return p, town.map.crop(win), SearchGrid(win, 10)
+    return junction_window()
 
 
 def test_unique_junction_gets_high_p_2m(junction):
@@ -251,22 +240,11 @@ def test_localize_without_a_p_2m_says_so(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def twin_junction(junction):
     """The junction's window with its neighbourhood copied 170-230 m away: two identical places."""
+    from conftest import with_twin
+
     pose, window, grid = junction
-    lay = window.layers.copy()
-    f = window.frame
-    r0, c0 = f.rowcol(np.array([[pose.x - 80.0, pose.y + 80.0]]))[0]  # north-west corner of the patch
-    n = int(round(160.0 / f.resolution))
-    H, W = f.shape
-    for dr, dc in ((460, 0), (-460, 0), (0, 460), (0, -460), (340, 0), (-340, 0), (0, 340), (0, -340)):
-        if 0 <= r0 + dr and r0 + dr + n <= H and 0 <= c0 + dc and c0 + dc + n <= W and 0 <= r0 and r0 + n <= H \
-                and 0 <= c0 and c0 + n <= W:
-            break
-    else:
-        pytest.fail("no room for the twin in the window")
-    lay[:, r0 + dr:r0 + dr + n, c0 + dc:c0 + dc + n] = lay[:, r0:r0 + n, c0:c0 + n]
-    # rows grow southwards, columns eastwards
-    twin = Pose2D(pose.x + dc * f.resolution, pose.y - dr * f.resolution, pose.yaw)
-    return pose, twin, MapRaster(lay, window.classes, f), grid
+    twin, twins = with_twin(pose, window)
+    return pose, twin, twins, grid
 
 
 def test_far_look_alike_the_fine_stage_never_aligned_caps_p_2m(twin_junction):
