@@ -48,9 +48,8 @@ parabolic fits.
   The corridor's placement joins the last level's states and the alternatives; one at a heading
   level 0 never swept has level-0 score 0, so a reversed answer reports confidence 0.
 * Cost (one core, ``eval/bench_fine.py``): about 20-40 ms per query seeded, a corridor search
-  about 40-60 ms more where it runs (1-20 % of the queries: +3-16 % of the fine stage on the tuning
-  sets, 0.99x per whole query paired, ``eval/results/speed_session19.md``); 0.4 s for a full 360 deg
-  sweep.
+  about 40-60 ms more where it runs (a minority of the queries; ``eval/results/speed_session19.md``);
+  0.4 s for a full 360 deg sweep.
 * ``Alignment.debug["alternatives"]``: the other distinct last-level hypotheses, best
   first, as (pose, last-level score, level-0 score), the answer excluded.
 

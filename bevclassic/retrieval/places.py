@@ -284,8 +284,8 @@ def _profiles(c: np.ndarray, q: "QueryDescriptor", yaws: np.ndarray) -> np.ndarr
 #: z-scored magnitudes between a query and the place nearest its truth, in units of the map's own
 #: spread (1). Valid for the settings it was measured at: 5 rings of a 50 m disc on the 8 m
 #: lattice of the 4 m coarse level (edge sigma 3 m), marking channels over their inner 2 rings.
-#: Measured by ``eval/place_ceiling.py --noise`` on synthetic noisy queries (city_scale_notes.md,
-#: "Session 9, recall4"); the inner ring's harmonics 1-2 are noisier than the map's spread (the
+#: Measured by ``eval/place_ceiling.py --noise`` on synthetic noisy queries (city_scale_notes.md);
+#: the inner ring's harmonics 1-2 are noisier than the map's spread (the
 #: 10 m ring turns over within the up to 5.7 m between the truth and its nearest place), so the
 #: inverse-noise weights keep them from outvoting the outer rings.
 PLACE_NOISE: dict[str, tuple] = {

@@ -311,24 +311,22 @@ class PyramidRetriever:
         #: by ring descriptor instead of exhaustively (a city map without window). From
         #: 1 km^2 the place search finds more and costs less than the exhaustive search;
         #: on the paper's 0.25 km^2 windows and maps under 1 km^2 the two are alike
-        #: (eval/results/city_scale_notes.md, session 20)
+        #: (eval/results/city_scale_notes.md)
         place_search_min_km2: float = 1.0
         place_rings: int = option(5, ge=1)
         place_harmonics: int = 2
         place_stride_m: float = option(8.0, gt=0.0)
         #: the ``place_candidates`` places nearest in descriptor space, one per
         #: ``place_separation_m`` block, correlated over +-``place_search_m`` (at the headings below).
-        #: The rescore reaches ~60 of them and an unsure query's second pass the deeper shortlist's
-        #: (``place_second_candidates``), so 500 find what 800 did at 0.94x the time
-        #: (eval/results/city_scale_notes.md, "Session 14, lead")
+        #: The rescore reaches a few dozen of them and an unsure query's second pass the deeper
+        #: shortlist's (``place_second_candidates``), so a shortlist of a few hundred finds what a
+        #: larger one does at less cost (eval/results/city_scale_notes.md)
         place_candidates: int = option(500, ge=1)
         place_separation_m: float = option(24.0, gt=0.0)
         place_search_m: float = option(8.0, ge=0, le=MAX_SEARCH_M)
         #: the best ``place_phase_pool`` places by harmonic magnitudes are ranked again with
-        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); 2000 of a
-        #: 25 km^2 map's ~390,000 shortlisted 716-800 of the 800 places 20,000 do and kept every R@1m
-        #: outcome of the tuning towns, 1000 did not (eval/results/city_scale_notes.md, with 800
-        #: candidates)
+        #: ``place_phase_weight`` x the distance their phases add (0: magnitudes only); a pool of a
+        #: few thousand keeps what a far larger one shortlists (eval/results/city_scale_notes.md)
         place_phase_weight: float = option(0.5, ge=0.0)
         place_phase_pool: int = option(2000, ge=1)
         #: each place is correlated only at the ``place_headings`` best headings of its
@@ -337,8 +335,8 @@ class PyramidRetriever:
         place_heading_spread: int = option(1, ge=0)
         #: the places are ranked for the rescore by their best coarse score minus
         #: ``place_prior_weight`` x their descriptor distance over the shortlist's median distance
-        #: (0: the coarse score alone). The 4 m filter alone sends the truth's place to the rescore
-        #: less often than the two together (eval/results/city_scale_notes.md, "Session 10, rank6")
+        #: (0: the coarse score alone): the 4 m filter alone sends the truth's place to the rescore
+        #: less often than the two together (eval/results/city_scale_notes.md)
         place_prior_weight: float = option(0.3, ge=0.0)
         #: query rings observed less than this fraction end the descriptor
         place_min_coverage: float = option(0.5, gt=0.0, le=1.0)
@@ -355,9 +353,8 @@ class PyramidRetriever:
         #: ``place_rescore_pairs`` coarse pairs of the place search (the heading modes of the places
         #: that score best) are scored again by the fine level's masked NCC over
         #: +-``place_rescore_m`` and +-``place_rescore_span_deg`` (one step either side), and that
-        #: score ranks them for the refine; 0: off (100: with the second pass below, an unsure query
-        #: reaches the pairs past them anyway, and a confident one rarely needs them; "Session 12,
-        #: adapt12" and "Session 13, lead" in eval/results/city_scale_notes.md)
+        #: score ranks them for the refine; 0: off (with the second pass below an unsure query reaches
+        #: the pairs past them anyway, and a confident one rarely needs them: city_scale_notes.md)
         place_rescore_pairs: int = option(100, ge=0)
         place_rescore_m: float = option(2.0, ge=0.0, le=MAX_SEARCH_M)
         place_rescore_span_deg: float = option(5.0, ge=0.0)
@@ -376,11 +373,9 @@ class PyramidRetriever:
         #: the places of that deeper shortlist not in the first, ranked among them on the first's
         #: scale) are rescored too, and when any of them enters the best ``max_pairs`` the refine and
         #: re-rank run again on the merged pairs; 0 pairs: off. Confident queries take the first
-        #: pass's path alone (the same answer at the same cost). Below a margin of 0.02 lie nearly
-        #: all of the first pass's misses and few of its finds on the tuning towns, and the second
-        #: pass finds queries the first cannot reach; 0.02-0.05 find the same queries there, and the
-        #: lowest sends the fewest to the second pass (eval/results/city_scale_notes.md, "Session 12,
-        #: adapt12" and "Session 12, lead")
+        #: pass's path alone (the same answer at the same cost). Below a small margin lie nearly all
+        #: of the first pass's misses and few of its finds, and the second pass finds queries the
+        #: first cannot reach (eval/results/city_scale_notes.md)
         place_second_pairs: int = option(500, ge=0)
         place_second_margin: float = option(0.02, ge=0.0, le=1.0)
         place_second_candidates: int = option(1600, ge=0)
@@ -502,8 +497,7 @@ class PyramidRetriever:
         coarse, _ = _window_slice(map_index.coarse, grid, sc // 2, 0)
         # the coarse level scores placements of the whole query disc: beyond the window the
         # map is unknown to it, as in :meth:`prepare` (with the map beyond the edge known, cells
-        # on the window's rim out-scored the true cell: 4 broken / 1 fixed at 2 m on 100 hard
-        # tuning queries, seed 11; eval/results/speed_merged.md)
+        # on the window's rim out-score the true cell: eval/results/speed_merged.md)
         coarse_channels = coarse.channels * (_inside_fraction(coarse.frame, grid.window) >= 0.5)
         fine, _ = _window_slice(map_index.fine, grid, F.template_size(cfg.fine_resolution, cfg.radius_m) // 2,
                                 int(math.ceil(self._fine_reach_m() / cfg.fine_resolution)) + 1)
