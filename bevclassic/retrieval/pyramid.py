@@ -381,9 +381,9 @@ class PyramidRetriever:
         place_second_candidates: int = option(1600, ge=0)
 
         def __post_init__(self):
-            check_options(self, "retriever[pyramid]")  # the option() ranges also for Config(...) built directly
-            if self.place_harmonics < 0:
-                raise ValueError("place_harmonics must be >= 0")
+            # every single option's range (option() or the naming rules), also for Config(...) built directly;
+            # below only what ties options together
+            check_options(self, "retriever[pyramid]")
             if self.place_harmonics == 0 and (self.place_headings > 0 or self.place_phase_weight > 0):
                 # the headings and the phase re-rank come from harmonics 1..place_harmonics
                 raise ValueError("place_harmonics 0 needs place_headings 0 and place_phase_weight 0")
@@ -399,25 +399,11 @@ class PyramidRetriever:
             if self.place_headings > self.coarse_rotations:
                 raise ValueError(f"place_headings must not exceed coarse_rotations ({self.coarse_rotations}), "
                                  f"got {self.place_headings}")
-            for name in ("coarse_resolution", "fine_resolution", "final_resolution", "fine_step_deg",
-                         "final_step_deg"):
-                if not getattr(self, name) > 0:
-                    raise ValueError(f"{name} must be positive")
-            for name in ("fine_span_deg", "fine_search_m", "final_span_deg", "final_search_m",
-                         "final_separation_m", "fine_wide_search_m", "fine_wide_pairs"):
-                if getattr(self, name) < 0:
-                    raise ValueError(f"{name} must be >= 0")
             for span, step in (("fine_span_deg", "fine_step_deg"), ("final_span_deg", "final_step_deg")):
                 n = 2 * _half_sweep(getattr(self, span), getattr(self, step)) + 1
                 if n > MAX_LOCAL_HEADINGS:
                     raise ValueError(f"{span} / {step} sweep {f'{n:.0f}' if n < 1e15 else f'{n:.3g}'} headings per "
                                      f"pair, more than {MAX_LOCAL_HEADINGS}; use a coarser {step}")
-            for name in ("peaks", "headings_per_peak", "max_candidates", "supersample"):
-                if getattr(self, name) < 1:
-                    raise ValueError(f"{name} must be >= 1")
-            for name in ("final_places", "final_places_confident"):
-                if getattr(self, name) < 0:
-                    raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
     map_index_class = PyramidMapIndex
     #: options only a query reads: a map index (:meth:`prepare_map`) is the same under any of their
