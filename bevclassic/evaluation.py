@@ -261,9 +261,10 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
         result = loc.localize_sample(ds, sample)
         pred = to_prediction(sample_id, result, time_s=time.perf_counter() - t0,
                              cpu_s=time.process_time() - c0, calibrated=calibrated)
-        chosen = getattr(loc.segmenter, "chosen", None)
-        if callable(chosen):  # a segmenter that picks one per sample (``auto``) says which
-            pred.extra["segmenter"] = chosen(sample)
+        from .stages import ChoosesPerSample
+
+        if isinstance(loc.segmenter, ChoosesPerSample):  # a segmenter that picks one per sample (``auto``)
+            pred.extra["segmenter"] = loc.segmenter.chosen(sample)
         if sample.pose is not None:  # where the search met and lost the truth, after the fact (the report's counts)
             from .diagnosis import brief, window_search_verdict
 
@@ -408,7 +409,9 @@ def _drop_lines(path: Path, ids: set[str]) -> None:
 def reads_own_classes(retriever) -> bool:
     """Whether ``retriever`` reads classes of its own (a learned model's, by name: it says what it lacks through
     its ``classes_problem``) rather than picking layers by :data:`bevclassic.raster.CLASSES`."""
-    return getattr(retriever, "classes_problem", None) is not None
+    from .stages import ReadsOwnClasses
+
+    return isinstance(retriever, ReadsOwnClasses)
 
 
 def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
@@ -427,13 +430,14 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                            f"sample(s) lack (first: id {first.id!r}); {outcome}. Pick a "
                            f"segmenter that fits the data, e.g. --set segmenter.name=auto",
                            file=ds.root / "samples.jsonl", line=first.line, key="sensors")
-    classes_problem = getattr(retriever, "classes_problem", None)
-    problem = classes_problem(ds.classes) if classes_problem is not None else None
+    from .stages import FixedGrid
+
+    problem = retriever.classes_problem(ds.classes) if reads_own_classes(retriever) else None
     if problem:
         raise DatasetError(f"retriever '{cfg['retriever']['name']}': {problem}; {outcome}",
                            file=ds.root / "dataset.json", key="classes")
-    grid_problem = getattr(retriever, "grid_problem", None)
-    if grid_problem is not None:
+    if isinstance(retriever, FixedGrid):
+        grid_problem = retriever.grid_problem
         problems = []
         for s in samples:
             try:

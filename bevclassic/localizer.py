@@ -35,7 +35,7 @@ from .errors import ConfigError
 from .geometry import Pose2D
 from .grid import SearchGrid
 from .raster import BEVRaster, MapRaster
-from .stages import Alignment, Candidate, Retrieval, SensorInput
+from .stages import Alignment, Candidate, CountsFrames, Retrieval, SensorInput
 
 __all__ = ["StageConfig", "LocalizerConfig", "Localizer", "LocalizationResult", "AlignedCandidate",
            "WindowCache", "align_candidates", "Stopwatch"]
@@ -367,7 +367,7 @@ class Localizer:
             if self._bev_from_sensors(inputs.query is not None, inputs.sensors):
                 # such a BEV fuses no history query rasters; a lidar one accumulated its own earlier sweeps
                 fused = query
-                frames_used = self.segmenter.frames_fused(inputs) if hasattr(self.segmenter, "frames_fused") else 1
+                frames_used = self.segmenter.frames_fused(inputs) if isinstance(self.segmenter, CountsFrames) else 1
             else:
                 fused, frames_used = self.fuse_history(query, history)
             latest = query if fused is not query else None  # the frame of now, where history was fused into it

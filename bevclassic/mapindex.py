@@ -48,7 +48,10 @@ _FORMAT = "bevclassic-map-index"
 
 
 def supports_map_index(retriever) -> bool:
-    return hasattr(retriever, "prepare_map") and hasattr(retriever, "view")
+    """Whether ``retriever`` indexes whole maps (:class:`~bevclassic.stages.MapIndexedRetriever`)."""
+    from .stages import MapIndexedRetriever
+
+    return isinstance(retriever, MapIndexedRetriever)
 
 
 def retriever_identity(retriever) -> dict:

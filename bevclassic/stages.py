@@ -18,7 +18,7 @@ from .raster import BEVRaster, MapRaster
 
 __all__ = [
     "Candidate", "Retrieval", "Alignment", "Segmenter", "Retriever", "Aligner", "MapIndex",
-    "SensorInput",
+    "SensorInput", "CountsFrames", "ChoosesPerSample", "MapIndexedRetriever", "ReadsOwnClasses", "FixedGrid",
 ]
 
 
@@ -143,3 +143,49 @@ class Aligner(Protocol):
 
     def align(self, query: BEVRaster, window: MapRaster, grid: SearchGrid,
               candidate: Candidate) -> Alignment: ...
+
+
+# -- optional capabilities: a stage that has one implements its method; the pipeline asks with isinstance --------
+@runtime_checkable
+class CountsFrames(Protocol):
+    """A segmenter that fuses earlier frames of its own (a lidar one accumulates the sample's
+    ``sensors.lidar_history``): how many frames went into the BEV it built (``frames_used``)."""
+
+    def frames_fused(self, inputs: SensorInput) -> int: ...
+
+
+@runtime_checkable
+class ChoosesPerSample(Protocol):
+    """A segmenter that picks one of several segmenters per sample (``auto``): which one (eval writes it into
+    the prediction line as ``segmenter``)."""
+
+    def chosen(self, sample) -> str | None: ...
+
+
+@runtime_checkable
+class MapIndexedRetriever(Protocol):
+    """A retriever that indexes a whole map once (:mod:`bevclassic.mapindex` saves, caches and memory-maps the
+    index; ``map_index_class`` loads it) and serves each search window as a view of it. It may also say which
+    of its options the index depends on (``index_config() -> dict``, the cache key; default: all of them)."""
+
+    map_index_class: type
+
+    def prepare_map(self, map_raster: MapRaster) -> Any: ...
+
+    def view(self, map_index: Any, grid: SearchGrid) -> Any: ...
+
+
+@runtime_checkable
+class ReadsOwnClasses(Protocol):
+    """A retriever that reads classes of its own (a learned model's, by name) instead of picking layers by
+    :data:`bevclassic.raster.CLASSES`: what it cannot read in a dataset's classes (None: nothing)."""
+
+    def classes_problem(self, classes) -> str | None: ...
+
+
+@runtime_checkable
+class FixedGrid(Protocol):
+    """A retriever that scores grids of one shape only (a learned model's cells are fixed when trained): why it
+    cannot score ``grid`` (None: it can)."""
+
+    def grid_problem(self, grid: SearchGrid) -> str | None: ...

@@ -183,3 +183,29 @@ def test_another_tool_s_lines_stay_marked_when_the_first_eval_stops_on_one_of_th
     run = bc.evaluate(ds.root, out, plots=False)
     assert run.metrics["foreign_lines"] == 2
     assert "another tool" in (out / "report.md").read_text()
+
+
+def test_the_stages_optional_capabilities_are_declared_protocols():
+    """The pipeline asks a stage for an optional capability with isinstance on a Protocol of bevclassic.stages
+    (it probed hasattr for names a plugin author could not find declared anywhere; review22a)."""
+    from bevclassic import registry
+    from bevclassic.mapindex import supports_map_index
+    from bevclassic.stages import ChoosesPerSample, CountsFrames, FixedGrid, MapIndexedRetriever, ReadsOwnClasses
+
+    lidar, auto, query = (registry.create("segmenter", n) for n in ("lidar", "auto", "query"))
+    assert isinstance(lidar, CountsFrames) and isinstance(auto, CountsFrames) and not isinstance(query, CountsFrames)
+    assert isinstance(auto, ChoosesPerSample) and not isinstance(lidar, ChoosesPerSample)
+    pyramid, exhaustive = registry.create("retriever", "pyramid"), registry.create("retriever", "correlation")
+    assert isinstance(pyramid, MapIndexedRetriever) and supports_map_index(pyramid)
+    assert not isinstance(exhaustive, MapIndexedRetriever) and not supports_map_index(exhaustive)
+    assert not isinstance(pyramid, ReadsOwnClasses) and not isinstance(pyramid, FixedGrid)
+
+    class Plugin:  # a third-party retriever with a fixed grid declares it by the method alone
+        def prepare(self, window, grid): ...
+
+        def retrieve(self, query, index): ...
+
+        def grid_problem(self, grid):
+            return None
+
+    assert isinstance(Plugin(), FixedGrid) and not isinstance(Plugin(), MapIndexedRetriever)

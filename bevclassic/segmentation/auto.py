@@ -22,7 +22,7 @@ from typing import Any, Callable, Mapping, Sequence
 from ..errors import InputError
 from ..raster import BEVRaster
 from ..registry import register
-from ..stages import SensorInput
+from ..stages import CountsFrames, SensorInput
 
 __all__ = ["AutoSegmenter", "NEEDS", "SENSOR_SEGMENTERS", "choose", "plan", "builds_from_sensors"]
 
@@ -131,4 +131,4 @@ class AutoSegmenter:
         its history)."""
         name = choose(inputs.query is not None, inputs.sensors)
         stage = self._stage(name) if name not in (None, "query") else None
-        return stage.frames_fused(inputs) if hasattr(stage, "frames_fused") else 1
+        return stage.frames_fused(inputs) if isinstance(stage, CountsFrames) else 1
