@@ -631,6 +631,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                      f"line, a file they name, or dataset.json's grid or classes): localizing them again")
             if retry or changed:
                 _drop_lines(pred_path, retry | changed)
+            # not kept beside the run and its final read: two copies of 100,000 lines held 2.16 GB (probe22)
+            del earlier, gone
 
         writer = PredictionWriter(pred_path, digests=digests, guard=lock.check)
         t0 = time.perf_counter()
