@@ -414,6 +414,30 @@ def reads_own_classes(retriever) -> bool:
     return isinstance(retriever, ReadsOwnClasses)
 
 
+def _check_map_resolutions(ds: Dataset, samples: Sequence[Sample], cfg: dict, outcome: str) -> None:
+    """Stop before any work when a map's pixel does not divide the resolutions the retriever block-averages the
+    map to (a 0.3 m/px map against the pyramid's 4 / 2 / 1 m levels: "valid", then every sample an error row
+    that named no file). Read from each map's sidecar, the PNG not decoded."""
+    from .registry import map_resolutions
+
+    levels = map_resolutions(cfg)
+    if not levels:
+        return
+    seen: set[str] = set()
+    for s in samples:
+        if s.map in seen:
+            continue
+        seen.add(s.map)
+        res = ds.map_frame(s.map, sample=s).resolution
+        bad = [r for r in levels if abs(r / res - round(r / res)) > 1e-6 or round(r / res) < 1]
+        if bad:
+            raise DatasetError(f"map {s.map!r} is at {res:g} m/px, which does not divide the "
+                               f"{', '.join(f'{r:g}' for r in bad)} m/px retriever '{cfg['retriever']['name']}' "
+                               f"averages it to; {outcome}. Resample the map to 0.5 m/px (or another divisor of "
+                               "those)",
+                               file=ds.root / str(Path(s.map).with_suffix(".json")), key="resolution_m")
+
+
 def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
                outcome: str = "nothing was localized", retriever=None) -> dict[str, int]:
     """Stop before any work when the segmenter cannot run on the samples (a dataset without
@@ -424,6 +448,7 @@ def _preflight(ds: Dataset, samples: Sequence[Sample], cfg: dict, *,
 
     name = cfg["segmenter"]["name"]
     counts, lacking, needs = plan(name, samples)
+    _check_map_resolutions(ds, samples, cfg, outcome)
     if lacking:
         first = lacking[0]
         raise DatasetError(f"segmenter '{name}' needs {needs}, which {len(lacking)} of {len(samples)} "

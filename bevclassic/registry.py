@@ -18,7 +18,7 @@ from .config import from_mapping, to_mapping
 from .errors import ConfigError
 
 __all__ = ["KINDS", "register", "get", "create", "available", "plugin_errors", "describe",
-           "load_plugins", "query_resolutions", "option_ranges"]
+           "load_plugins", "query_resolutions", "map_resolutions", "option_ranges"]
 
 KINDS = ("segmenter", "retriever", "aligner")
 ENTRY_POINT_GROUP = "bevclassic.plugins"
@@ -170,6 +170,25 @@ def _resolution_values(obj) -> list[float]:
         elif f.name == "resolutions":
             out += [float(r) for r in v]
     return out
+
+
+def map_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
+    """Resolutions (m/px) to which a localizer config's retriever block-averages the map (``resolution``,
+    ``*_resolution``, ``resolutions`` of its options, undivided: the map is not supersampled), so each must be
+    a whole multiple of a map's pixel (the aligner resamples a map of any pixel). Empty for a retriever this
+    tree cannot build (its own error says why)."""
+    out: set[float] = set()
+    for kind in ("retriever",):
+        stage = config.get(kind) or {}
+        if "name" not in stage:
+            continue
+        try:
+            cfg = from_mapping(get(kind, stage["name"]).cls.Config, stage.get("options") or {},
+                               where=f"{kind}[{stage['name']}]")
+        except ConfigError:
+            continue
+        out |= set(_resolution_values(cfg))
+    return tuple(sorted(out))
 
 
 def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:

@@ -209,3 +209,25 @@ def test_the_stages_optional_capabilities_are_declared_protocols():
             return None
 
     assert isinstance(Plugin(), FixedGrid) and not isinstance(Plugin(), MapIndexedRetriever)
+
+
+def test_a_map_whose_pixel_does_not_divide_the_retriever_s_levels_stops_eval_before_any_work(tmp_path):
+    """A 0.3 m/px map was "valid", then every sample an error row naming no file (probe22). Now the preflight
+    names the map's sidecar and its resolution_m; 0.25, 0.5 and 1 m/px maps pass."""
+    from types import SimpleNamespace
+
+    from bevclassic.errors import DatasetError
+    from bevclassic.evaluation import _check_map_resolutions
+    from bevclassic.geometry import MapFrame
+
+    def ds_at(res):
+        return SimpleNamespace(root=tmp_path, map_frame=lambda rel, sample=None: MapFrame((0, 0, 600, 600), res))
+
+    samples = [SimpleNamespace(map="maps/town.png", line=1, id="a"), SimpleNamespace(map="maps/town.png", line=2,
+                                                                                        id="b")]
+    cfg = resolve("fast")[1]
+    for ok in (0.25, 0.5, 1.0):
+        _check_map_resolutions(ds_at(ok), samples, cfg, "nothing was localized")
+    with pytest.raises(DatasetError, match=r"0\.3 m/px, which does not divide the 1, 2, 4 m/px") as e:
+        _check_map_resolutions(ds_at(0.3), samples, cfg, "nothing was localized")
+    assert "town.json" in str(e.value) and "resolution_m" in str(e.value)
