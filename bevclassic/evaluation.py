@@ -392,6 +392,14 @@ def _check_config(out: Path, record: dict) -> list[str]:
     return notes
 
 
+def _holds_foreign_lines(path: Path) -> bool:
+    """Whether a predictions file holds a line bevclassic did not write (its lines carry ``DIGEST_KEY``): a text
+    scan that stops at the first such line, and reads no line as JSON, so a bad line cannot stop it."""
+    key = f'"{DIGEST_KEY}"'.encode()
+    with open(path, "rb") as fh:
+        return any(line.strip() and key not in line for line in fh)
+
+
 def _has_foreign_lines(out: Path) -> bool:
     record = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
     return bool(record.get("foreign_lines"))
@@ -620,7 +628,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         pred_path = out / PREDICTIONS_FILE
         record = {"preset": label, "localizer": cfg, "call": call, "dataset": str(Path(dataset_dir).resolve()),
                   "limit": limit, "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}
-        if foreign and pred_path.is_file() and pred_path.stat().st_size > 0:
+        if foreign and pred_path.is_file() and _holds_foreign_lines(pred_path):
             # marked in the same write as the config: a first call stopped before it read those lines (a bad
             # line, a Ctrl-C) left a config.json without the mark, and later calls scored them as this preset's
             record["foreign_lines"] = True
@@ -751,37 +759,42 @@ def preset_changes(label: str, cfg: Mapping) -> list[str]:
         return []
     out: list[str] = []
 
-    def full(mapping):
-        """The configuration with every stage's options filled with their defaults: an option set to its
-        default is no change (a preset's stages keep only the options it sets)."""
+    def defaults(kind: str, name) -> dict | None:
+        """A stage's options at their defaults (the fresh Config's), None for a stage this tree cannot build."""
         from . import registry
-        from .config import from_mapping, to_mapping
+        from .config import to_mapping
 
-        mapping = dict(mapping)
-        for kind in registry.KINDS:
-            stage = mapping.get(kind)
-            if isinstance(stage, Mapping) and isinstance(stage.get("name"), str):
-                try:
-                    cls = registry.get(kind, stage["name"]).cls.Config
-                    opts = to_mapping(from_mapping(cls, stage.get("options") or {}, where=f"{kind}[{stage['name']}]"))
-                except ConfigError:  # a stage this tree cannot build: compared as written
-                    continue
-                mapping[kind] = {**stage, "options": opts}
-        return mapping
+        try:
+            return to_mapping(registry.get(kind, name).cls.Config())
+        except (ConfigError, TypeError):
+            return None
 
     def walk(a, b, given, key: str) -> None:
-        # a and b filled with defaults are compared; a change is said as the run's config spells it (given)
-        if isinstance(a, Mapping) and isinstance(b, Mapping):
+        # a change is said as the run's config spells it (given)
+        if isinstance(a, Mapping) and isinstance(b, Mapping) and not key.endswith("options"):
             if a.get("name", b.get("name")) != b.get("name"):  # another stage: its name says it
                 out.append(f"{key}.name={b.get('name')}")
                 return
             given = given if isinstance(given, Mapping) else {}
             for k in sorted(set(a) | set(b), key=str):
-                walk(a.get(k), b.get(k), given.get(k, b.get(k)), f"{key}.{k}" if key else str(k))
+                sub = f"{key}.{k}" if key else str(k)
+                if k == "options" and key in ("segmenter", "retriever", "aligner"):
+                    # each option compared whole (a mapping option such as channels is replaced whole by --set),
+                    # an option left out standing for its default on both sides: an option set to its default is
+                    # no change, and one derived from another (place_noise from channels) is not listed
+                    dflt = defaults(key, b.get("name")) or {}
+                    oa, ob = dict(a.get(k) or {}), dict(b.get(k) or {})
+                    for o in sorted(set(oa) | set(ob), key=str):
+                        va, vb = oa.get(o, dflt.get(o)), ob.get(o, dflt.get(o))
+                        if va != vb:
+                            shown = (given.get(k) or {}).get(o, vb)
+                            out.append(f"{sub}.{o}={shown if isinstance(shown, str) else json.dumps(shown)}")
+                    continue
+                walk(a.get(k), b.get(k), given.get(k, b.get(k)), sub)
         elif a != b:
             out.append(f"{key}={given if isinstance(given, str) else json.dumps(given)}")
 
-    walk(full(base), full(cfg), cfg, "")
+    walk(base, cfg, cfg, "")
     return out
 
 

@@ -760,7 +760,8 @@ def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float, f
     ps = [min(p, p_answer) for _, p, _ in kept]
     room = max(0.0, 1.0 + SUM_TOLERANCE - p_answer)
     f = min(1.0, room / sum(ps)) if sum(ps) > 0 else 1.0
-    return p_answer, [Hypothesis(pose, round(float(p * f), 4)) for (pose, _, _), p in zip(kept, ps)]
+    # unrounded, as the answer's p_2m is written: a hypothesis rounded up could outrank its answer
+    return p_answer, [Hypothesis(pose, float(p * f)) for (pose, _, _), p in zip(kept, ps)]
 
 
 def assess(result, window, config):
@@ -786,5 +787,5 @@ def assess(result, window, config):
     if scale > 0.0:
         # monotone and only lowering: hypotheses stay at most the answer, their sum shrinks
         p = area(p, scale)
-        hyps = [replace(h, p_2m=round(area(h.p_2m, scale), 4)) for h in hyps]
+        hyps = [replace(h, p_2m=float(area(h.p_2m, scale))) for h in hyps]
     return replace(result, p_2m=p, hypotheses=tuple(hyps))

@@ -231,3 +231,39 @@ def test_a_map_whose_pixel_does_not_divide_the_retriever_s_levels_stops_eval_bef
     with pytest.raises(DatasetError, match=r"0\.3 m/px, which does not divide the 1, 2, 4 m/px") as e:
         _check_map_resolutions(ds_at(0.3), samples, cfg, "nothing was localized")
     assert "town.json" in str(e.value) and "resolution_m" in str(e.value)
+
+
+def test_a_mapping_option_changed_is_one_change_as_the_run_spelled_it():
+    """`--set retriever.options.channels=...` listed every dropped key as null and the place_noise derived from
+    channels (9 lines; review22c): a mapping option is compared whole."""
+    from bevclassic.evaluation import preset_changes
+
+    assert preset_changes(*resolve("fast", {"retriever.options.channels": {"drivable_area": 1.0}})) == [
+        'retriever.options.channels={"drivable_area": 1.0}']
+    assert preset_changes(*resolve("fast", {"aligner.options.resolutions": [2, 1, 0.5]})) == []
+
+
+def test_no_hypothesis_outranks_its_answer_once_written():
+    """The answer's p_2m is written unrounded; a hypothesis rounded to 4 places could read above it (0.49996
+    against 0.5; review22c)."""
+    from bevclassic import integrity
+    from bevclassic.geometry import Pose2D
+
+    p, hyps = integrity._coherent(Pose2D(0.0, 0.0, 0.0), 0.49996, [(Pose2D(50.0, 0.0, 0.0), 0.9, -0.5)])
+    assert p == 0.49996 and hyps and all(h.p_2m <= p for h in hyps)
+
+
+def test_a_folder_of_bevclassic_s_own_lines_is_not_marked_foreign(noisy_town, tmp_path):
+    """config.json deleted from a finished run: its lines all carry bevclassic's digest, so the next eval does not
+    call them another tool's (review22c)."""
+    import json
+
+    import bevclassic as bc
+
+    ds = noisy_town
+    out = tmp_path / "own"
+    bc.evaluate(ds.root, out, plots=False)
+    (out / "config.json").unlink()
+    run = bc.evaluate(ds.root, out, plots=False)
+    assert not json.loads((out / "config.json").read_text()).get("foreign_lines")
+    assert "foreign_lines" not in run.metrics
