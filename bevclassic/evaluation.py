@@ -427,6 +427,7 @@ def _check_map_resolutions(ds: Dataset, samples: Sequence[Sample], cfg: dict, ou
     map to (a 0.3 m/px map against the pyramid's 4 / 2 / 1 m levels: "valid", then every sample an error row
     that named no file). Read from each map's sidecar, the PNG not decoded."""
     from .registry import map_resolutions
+    from .retrieval._features import block_factor
 
     levels = map_resolutions(cfg)
     if not levels:
@@ -437,7 +438,12 @@ def _check_map_resolutions(ds: Dataset, samples: Sequence[Sample], cfg: dict, ou
             continue
         seen.add(s.map)
         res = ds.map_frame(s.map, sample=s).resolution
-        bad = [r for r in levels if abs(r / res - round(r / res)) > 1e-6 or round(r / res) < 1]
+        bad = []
+        for r in levels:  # the rule the retriever's map canvas applies (every sample failed on it before)
+            try:
+                block_factor(r, res, "map")
+            except InputError:
+                bad.append(r)
         if bad:
             raise DatasetError(f"map {s.map!r} is at {res:g} m/px, which does not divide the "
                                f"{', '.join(f'{r:g}' for r in bad)} m/px retriever '{cfg['retriever']['name']}' "

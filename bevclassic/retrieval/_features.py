@@ -142,7 +142,9 @@ def block_mean(a: np.ndarray, f: int) -> np.ndarray:
     return out
 
 
-def _factor(coarse: float, fine: float, what: str) -> int:
+def block_factor(coarse: float, fine: float, what: str) -> int:
+    """How many ``fine`` pixels a ``coarse`` one averages; InputError when ``coarse`` is no whole multiple of
+    ``fine`` (the map and query canvases, and the preflight that checks a dataset's maps before any work)."""
     f = coarse / fine
     r = round(f)
     if r < 1 or abs(f - r) > 1e-6:
@@ -197,7 +199,7 @@ def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequenc
     edge softening), so a city map never needs its channels at full resolution at once;
     the result does not depend on the strip size.
     """
-    f = _factor(resolution, window.resolution, "retrieval resolution")
+    f = block_factor(resolution, window.resolution, "retrieval resolution")
     x0, y0, x1, y1 = (float(v) for v in window_bounds)
     res = window.resolution
     ncols = grid_steps(x1, x0, resolution, "up") + 2 * pad
@@ -251,7 +253,7 @@ def query_pyramid(query: BEVRaster, specs: Sequence[ChannelSpec], *, resolutions
                   edge_sigma_m: float) -> tuple[QueryPyramid, ...]:
     """Query channels area-averaged to each of ``resolutions`` (multiples of the query's)."""
     h, w = query.shape
-    factors = [_factor(r, query.resolution, "query resolution") for r in resolutions]
+    factors = [block_factor(r, query.resolution, "query resolution") for r in resolutions]
     for r, f in zip(resolutions, factors):
         if h % f or w % f:
             raise InputError(f"query shape {query.shape} does not divide into {r} m pixels")
@@ -356,7 +358,7 @@ def templates(q: QueryPyramid, yaws: Sequence[float], *, resolution: float, size
     values : (R, K, size, size) float32, premultiplied by the weight
     weight : (R, size, size) float32
     """
-    s = _factor(resolution, q.frame.resolution, "template resolution")
+    s = block_factor(resolution, q.frame.resolution, "template resolution")
     ext = size * resolution
     tframe = MapFrame((-ext / 2, -ext / 2, ext / 2, ext / 2), resolution / s)
     # hypotheses often share a heading (peaks of one road direction): rotate each heading once
