@@ -777,7 +777,7 @@ def preset_changes(label: str, cfg: Mapping) -> list[str]:
 
     def walk(a, b, given, key: str) -> None:
         # a change is said as the run's config spells it (given)
-        if isinstance(a, Mapping) and isinstance(b, Mapping) and not key.endswith("options"):
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
             if a.get("name", b.get("name")) != b.get("name"):  # another stage: its name says it
                 out.append(f"{key}.name={b.get('name')}")
                 return
