@@ -448,11 +448,7 @@ class Localizer:
         tp = time.perf_counter()
         index = self.retriever.view(self._map_index, grid)
         prep = time.perf_counter() - tp
-        result = self.localize(inputs, window, grid, index=index, history=history)
-        result.timings["prepare"] = prep
-        result.timings["index"] = index_s
-        result.timings["total"] += prep + index_s
-        return result
+        return _with_index_times(self.localize(inputs, window, grid, index=index, history=history), prep, index_s)
 
     def localize_sample(self, dataset, sample, *, reuse_window: bool = True) -> LocalizationResult:
         """Load one sample of a :class:`~bevclassic.dataset.Dataset` and localize it.
@@ -480,11 +476,7 @@ class Localizer:
         if not reuse_window:
             self._cache = WindowCache()
         window, grid, index, _ = self._cache.get(key, build)
-        result = self.localize(inputs, window, grid, index=index, history=history)
-        result.timings["prepare"] = prep
-        result.timings["index"] = index_s
-        result.timings["total"] += prep + index_s
-        return result
+        return _with_index_times(self.localize(inputs, window, grid, index=index, history=history), prep, index_s)
 
     def window_index(self, dataset, sample, window: MapRaster, grid: SearchGrid):
         """The retriever's index of ``sample``'s window as :meth:`localize_sample` makes it: a view of
@@ -507,6 +499,15 @@ class Localizer:
             tp = time.perf_counter()
             index = self.prepare(window, grid)
         return index, index_s, time.perf_counter() - tp
+
+
+def _with_index_times(result: LocalizationResult, prepare_s: float, index_s: float) -> LocalizationResult:
+    """``result`` with the index's times in its timings: its window's share (``prepare``) and building or
+    loading its map's (``index``), both in ``total`` too (localize was handed the index ready)."""
+    result.timings["prepare"] = prepare_s
+    result.timings["index"] = index_s
+    result.timings["total"] += prepare_s + index_s
+    return result
 
 
 def _map_digest(map_raster: MapRaster) -> str:
