@@ -177,18 +177,15 @@ def map_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
     ``*_resolution``, ``resolutions`` of its options, undivided: the map is not supersampled), so each must be
     a whole multiple of a map's pixel (the aligner resamples a map of any pixel). Empty for a retriever this
     tree cannot build (its own error says why)."""
-    out: set[float] = set()
-    for kind in ("retriever",):
-        stage = config.get(kind) or {}
-        if "name" not in stage:
-            continue
-        try:
-            cfg = from_mapping(get(kind, stage["name"]).cls.Config, stage.get("options") or {},
-                               where=f"{kind}[{stage['name']}]")
-        except ConfigError:
-            continue
-        out |= set(_resolution_values(cfg))
-    return tuple(sorted(out))
+    ret = config.get("retriever") or {}
+    if "name" not in ret:
+        return ()
+    try:
+        cfg = from_mapping(get("retriever", ret["name"]).cls.Config, ret.get("options") or {},
+                           where=f"retriever[{ret['name']}]")
+    except ConfigError:
+        return ()
+    return tuple(sorted(set(_resolution_values(cfg))))
 
 
 def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
