@@ -392,13 +392,13 @@ class Localizer:
             watch.times["total"] = watch.elapsed()
             return result
 
-        if not retrieval.ok or not retrieval.candidates:
-            return finish(False, None, f"retrieval: {retrieval.reason or 'no candidates'}", 0.0, [], None)
+        if not retrieval.ok:
+            return finish(False, None, f"retrieval: {retrieval.reason}", 0.0, [], None)
 
         with watch("align"):
             aligned, chosen = align_candidates(self.aligner, fused, window, grid, retrieval, self.config)
         if chosen is None:
-            reasons = "; ".join(f"#{a.rank} {a.alignment.reason or 'failed'}" for a in aligned)
+            reasons = "; ".join(f"#{a.rank} {a.alignment.reason}" for a in aligned)
             return finish(False, None, f"alignment: {reasons}", 0.0, aligned, None)
         best = aligned[chosen].alignment
         if best.confidence < self.config.min_confidence:
@@ -545,7 +545,7 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
     if config.select == "ncc" and len(aligned) > 1:
         # one score for every block (only needed when there is something to compare)
         aligned = [replace(a, score=_ncc_score(query, window, a.alignment)) for a in aligned]
-    good = [i for i, a in enumerate(aligned) if a.alignment.ok and a.alignment.pose is not None]
+    good = [i for i, a in enumerate(aligned) if a.alignment.ok]
     if not good:
         return aligned, None
     best = max(good, key=lambda i: aligned[i].score)

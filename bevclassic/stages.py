@@ -46,8 +46,9 @@ class Retrieval:
         Best minus second-best *cell* score outside the best cell's 3x3 block,
         normalised to [0, 1]; small = ambiguous.
     ok : bool
+        True means at least one candidate (checked on construction).
     reason : str
-        Why the retrieval is not ok (e.g. "query has no valid pixels").
+        Why the retrieval is not ok (e.g. "query has no valid pixels"); required when not ok.
     debug : dict
         Method-specific arrays for pictures (score surfaces ...).
     """
@@ -58,6 +59,13 @@ class Retrieval:
     ok: bool = True
     reason: str = ""
     debug: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        # a failed estimate is a value with a reason; an ok one has what it claims, so a consumer tests ok alone
+        if self.ok and not self.candidates:
+            raise ValueError("Retrieval(ok=True) needs at least one candidate; use Retrieval.failed(reason, shape)")
+        if not self.ok and not (isinstance(self.reason, str) and self.reason.strip()):
+            raise ValueError("Retrieval(ok=False) needs a reason saying why")
 
     @property
     def best(self) -> Candidate | None:
@@ -77,11 +85,11 @@ class Alignment:
     Attributes
     ----------
     pose : Pose2D or None
-        The ego pose in the world frame; present when ``ok`` (and possibly when a
-        low-confidence estimate exists, for debugging).
+        The ego pose in the world frame; always present when ``ok`` (checked on construction),
+        and possibly when a declined low-confidence estimate exists, for debugging.
     ok : bool
     reason : str
-        Empty when ok; otherwise why the estimate was declined.
+        Empty when ok; otherwise why the estimate was declined (required).
     confidence : float in [0, 1]
         Higher = more likely right; compare against the aligner's documented threshold.
     inliers : int
@@ -99,6 +107,12 @@ class Alignment:
     inliers: int = 0
     transform: np.ndarray | None = None
     debug: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.ok and self.pose is None:
+            raise ValueError("Alignment(ok=True) needs a pose; use Alignment.failed(reason)")
+        if not self.ok and not (isinstance(self.reason, str) and self.reason.strip()):
+            raise ValueError("Alignment(ok=False) needs a reason saying why")
 
     @classmethod
     def failed(cls, reason: str, **kw) -> "Alignment":
