@@ -308,10 +308,9 @@ class Localizer:
         self.aligner = registry.create("aligner", c.aligner.name, c.aligner.options)
         integrity.load_model(c)  # a missing or malformed p_2m table fails here, before any work
         self._cache = WindowCache()
-        # localize_map's index of the most recent map, the map it was built from, and its digest
+        # the map localize_map last indexed and its key in self._cache.maps (whose index it is, until replaced)
         self._map: MapRaster | None = None
         self._map_key: str | None = None
-        self._map_index: Any = None
 
     # -- stages ---------------------------------------------------------------------------
     def prepare(self, window: MapRaster, grid: SearchGrid) -> Any:
@@ -435,18 +434,21 @@ class Localizer:
         window = map_raster.crop(grid.window)
         if not supports_map_index(self.retriever):
             return self.localize(inputs, window, grid, history=history)
+        # one map's index in memory at a time, whichever path built it: the store localize_sample uses,
+        # under a key of the raster's digest (a dataset's map is keyed by its file, so the two never match)
+        store = self._cache.maps
         index_s = 0.0
-        if self._map is not map_raster:
-            key = _map_digest(map_raster)
-            if key != self._map_key:
-                self._map = self._map_key = self._map_index = None  # the old index goes before the next is built
+        if self._map is not map_raster or store.key != self._map_key:
+            key = "raster:" + _map_digest(map_raster)
+            if key != store.key:
+                store.key = store.index = None  # the old index goes before the next is built
                 t0 = time.perf_counter()
-                self._map_index = build_index(self.retriever, map_raster)
+                index = build_index(self.retriever, map_raster)
                 index_s = time.perf_counter() - t0
-                self._map_key = key
-            self._map = map_raster
+                store.key, store.index = key, index
+            self._map, self._map_key = map_raster, key
         tp = time.perf_counter()
-        index = self.retriever.view(self._map_index, grid)
+        index = self.retriever.view(store.index, grid)
         prep = time.perf_counter() - tp
         return _with_index_times(self.localize(inputs, window, grid, index=index, history=history), prep, index_s)
 

@@ -37,3 +37,32 @@ def test_failed_retrieval_needs_a_reason():
         Retrieval.failed("", (2, 3))
     r = Retrieval.failed("query has no valid pixels", (2, 3))
     assert not r.ok and r.cell_scores.shape == (2, 3) and np.all(np.isneginf(r.cell_scores))
+
+
+def test_a_localizer_holds_one_map_index_whichever_path_built_it(tmp_path):
+    """localize_map kept its own index beside the store localize_sample uses, so a Localizer driven both ways
+    held one map's index twice (review22b #8). Now the store holds one; the answers are as before, each path
+    rebuilding or reloading the other's map when it changes hands, and a map kept in memory costs nothing."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer, load_inputs
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "ds", seed=32, samples=2, level="noisy", town_size_m=600.0)
+    ds = Dataset(tmp_path / "ds")
+    s, t = ds.samples
+    loc = Localizer(resolve("fast")[1])
+    first = loc.localize_sample(ds, s)
+    held = loc._cache.maps.index
+    inputs, history = load_inputs(ds, s)
+    m = ds.load_map(s.map)
+    by_map = loc.localize_map(inputs, m, ds.grid(s), history=history)
+    assert by_map.pose == first.pose and by_map.p_2m == first.p_2m and by_map.timings["index"] > 0
+    assert loc._cache.maps.index is not held and loc._cache.maps.key.startswith("raster:")
+    again = loc.localize_map(inputs, m, ds.grid(s), history=history)
+    assert again.pose == first.pose and again.timings["index"] == 0  # kept
+    second = loc.localize_sample(ds, t)
+    assert not loc._cache.maps.key.startswith("raster:")  # the dataset's map took the store's one place
+    assert second.pose == Localizer(resolve("fast")[1]).localize_sample(ds, t).pose
+    back = loc.localize_map(inputs, m, ds.grid(s), history=history)
+    assert back.pose == first.pose and back.timings["index"] > 0  # rebuilt: it was not kept beside
