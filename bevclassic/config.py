@@ -21,8 +21,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Iterator, Mapping
 
-from ._io import json_loads
-from .errors import ConfigError
+from ._io import json_loads, load_json
+from .errors import ConfigError, ConfigFileError
 
 __all__ = ["from_mapping", "to_mapping", "parse_overrides", "expand_dotted", "apply_overrides", "fields_of", "Range",
            "option", "option_range", "check_options", "NAME_RULES", "load_config_json"]
@@ -287,19 +287,10 @@ def to_mapping(obj) -> Any:
 
 
 def load_config_json(path) -> Any:
-    """Parse a JSON file of settings (a preset file, a p_2m table); malformed or too deeply
-    nested JSON raises :class:`ConfigError` naming the file (and the line)."""
-    from pathlib import Path
-
-    path = Path(path)
-    try:  # utf-8-sig: a byte-order mark is not an error (as in the dataset's own JSON files)
-        return json_loads(path.read_text(encoding="utf-8-sig"))
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"{path}:{e.lineno}: malformed JSON ({e.msg})") from None
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{path}: not a UTF-8 text file ({e.reason})") from None
-    except RecursionError:
-        raise ConfigError(f"{path}: JSON nested too deeply") from None
+    """Parse a JSON file of settings (a preset file, a p_2m table); a missing file, malformed or too deeply
+    nested JSON raise :class:`~bevclassic.errors.ConfigFileError` (an InputError and a ConfigError) naming
+    the file (and the line)."""
+    return load_json(path, what="settings file", error=ConfigFileError)
 
 
 def _parse_value(text: str, key: str) -> Any:

@@ -122,15 +122,6 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
                 raise DatasetError("JSON nested too deeply", file=path, line=i) from None
 
 
-def _run_dataset(config_path: Path) -> str | None:
-    """The dataset an eval run folder's config.json names, or None when it cannot be read."""
-    try:
-        rec = json.loads(config_path.read_text(encoding="utf-8-sig"))
-    except (OSError, ValueError, RecursionError):
-        return None
-    return rec.get("dataset") if isinstance(rec, dict) and isinstance(rec.get("dataset"), str) else None
-
-
 # --- data model ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DatasetHeader:
@@ -437,7 +428,10 @@ class Dataset:
         path = self.root / "dataset.json"
         if not path.exists() and (self.root / "config.json").is_file() and (self.root / "predictions.jsonl").exists():
             # `eval RUN --out ...` (the run folder where its dataset goes) said only "dataset header not found"
-            run = _run_dataset(self.root / "config.json")
+            from .evaluation import read_run_config
+
+            run = (read_run_config(self.root) or {}).get("dataset")
+            run = run if isinstance(run, str) else None
             raise DatasetError("not found: this folder is an eval run folder (config.json, predictions.jsonl), not "
                                "a dataset" + (f"; its dataset is {run}" if run else ""), file=path)
         d = load_json(path, what="dataset header (every dataset needs one)", error=DatasetError)

@@ -50,6 +50,11 @@ class DatasetError(InputError):
     """A dataset in format v1 does not follow the format document."""
 
 
+class ConfigFileError(InputError, ConfigError):
+    """A settings file (a preset file, a p_2m table, a level file) cannot be read as JSON: located like
+    bad input (file, line), and a configuration error to whoever catches those."""
+
+
 class WorkerDiedError(BevError, RuntimeError):
     """A worker process of a run died (killed, out of memory, a native crash); finished work is kept."""
 

@@ -57,14 +57,15 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ._io import FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, listing
+from ._io import (FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, json_loads,
+                  listing)
 from .dataset import (DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions,
                       unread_classes_problem)
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
 __all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",
-           "check_run_folder", "versions", "one_thread_per_worker", "die_with_parent", "stop_workers",
-           "MAX_CELL_SCORES", "TOP_CELLS"]
+           "check_run_folder", "read_run_config", "is_run_config", "versions", "one_thread_per_worker",
+           "die_with_parent", "stop_workers", "MAX_CELL_SCORES", "TOP_CELLS"]
 
 CONFIG_FILE = "config.json"
 PREDICTIONS_FILE = "predictions.jsonl"
@@ -323,15 +324,40 @@ def p2m_tables(config: Mapping) -> dict[str, str]:
     return {f"p_2m table {p.name}": hashlib.sha1(p.read_bytes()).hexdigest()[:12] for p in paths if p.is_file()}
 
 
+def is_run_config(record) -> bool:
+    """Whether ``record`` (a parsed JSON value) is what :func:`evaluate` writes into a run folder's config.json:
+    an object with the run's ``localizer`` options and its ``dataset``."""
+    return isinstance(record, Mapping) and isinstance(record.get("localizer"), Mapping) and "dataset" in record
+
+
+def _config_record(path: Path) -> tuple[object, str]:
+    """(the JSON value of the config.json ``path``, "") or (None, why it is no record of a run). A byte-order
+    mark (an editor's) is read past; OSError is the caller's."""
+    try:
+        record = json_loads(path.read_text(encoding="utf-8-sig"))
+    except (ValueError, RecursionError) as e:  # torn, hand-edited, not text (UnicodeDecodeError), nested deep
+        return None, f"not JSON: {type(e).__name__}"
+    return record, ("" if isinstance(record, dict) else f"a JSON {type(record).__name__}, not an object")
+
+
+def read_run_config(folder: str | Path) -> dict | None:
+    """The record of the eval run in ``folder`` (its config.json: ``localizer``, ``dataset``, ``preset`` ...),
+    or None when the folder holds none: no config.json, one that is not a regular file (opening a FIFO there
+    waited for a writer, for ever), cannot be read, or is not such a record (:func:`is_run_config`). The one
+    reader of a run folder's config.json: the dataset reader (a run folder given as a dataset), the run-folder
+    check and ``--preset RUN_FOLDER`` apply its rule."""
+    path = Path(folder) / CONFIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        record, why = _config_record(path)
+    except OSError:
+        return None
+    return record if not why and is_run_config(record) else None
+
+
 def _is_run_folder(out: Path) -> bool:
-    path = out / CONFIG_FILE
-    try:  # a plain file only: opening a FIFO there waited for a writer, for ever
-        cfg = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
-        if isinstance(cfg, dict) and "localizer" in cfg and "dataset" in cfg:
-            return True
-    except (OSError, ValueError, RecursionError):  # RecursionError: a config.json nested thousands deep
-        pass
-    return (out / PREDICTIONS_FILE).is_file()
+    return read_run_config(out) is not None or (out / PREDICTIONS_FILE).is_file()
 
 
 def check_run_folder(out: str | Path) -> None:
@@ -357,11 +383,7 @@ def _check_config(out: Path, record: dict) -> list[str]:
     path = out / CONFIG_FILE
     notes: list[str] = []
     if path.is_file():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8-sig"))  # a byte-order mark: an editor's, not a tear
-            why = "" if isinstance(old, dict) else f"a JSON {type(old).__name__}, not an object"
-        except (ValueError, RecursionError) as e:  # torn, hand-edited, not text (UnicodeDecodeError)
-            old, why = None, f"not JSON: {type(e).__name__}"
+        old, why = _config_record(path)
         if why:
             old = None
             pred = out / PREDICTIONS_FILE
@@ -401,8 +423,8 @@ def _holds_foreign_lines(path: Path) -> bool:
 
 
 def _has_foreign_lines(out: Path) -> bool:
-    record = json.loads((out / CONFIG_FILE).read_text(encoding="utf-8"))
-    return bool(record.get("foreign_lines"))
+    record = read_run_config(out)
+    return bool(record is not None and record.get("foreign_lines"))
 
 
 def _drop_lines(path: Path, ids: set[str]) -> None:
