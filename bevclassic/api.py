@@ -169,7 +169,7 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         accept_p_2m`` (0.9 by default), None (UNRATED) where p_2m is not calibrated (a
         feature-matching aligner) or not estimated (``calibration`` ``none``: p_2m 0, no hypotheses).
     """
-    from .grid import SearchGrid, grid_spec
+    from .grid import grid_for
     from .localizer import Localizer
     from .presets import resolve
     from .stages import SensorInput
@@ -185,19 +185,8 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
     elif not isinstance(localizer, Localizer):  # a preset name here was "'str' object has no attribute"
         raise TypeError(f"localizer must be a bc.Localizer, got {type(localizer).__name__} {localizer!r:.60}; "
                         "a preset by name is preset=...")
-    bounds = four_numbers(window, "window") if window is not None else m.bounds
-    # the dataset reader's check (one validator); its error names the argument as the caller wrote it
-    # (the grid's own says "cells"), GridSpecError being a ValueError
-    cells, cell_m = grid_spec(grid_cells, cell_m)
-    grid = SearchGrid(bounds, cells) if cell_m is None else SearchGrid.of_cell_size(bounds, cell_m)
-    if not m.frame.contains(grid.window):
-        raise ValueError(f"window {grid.window} is not inside the map bounds {m.bounds}")
-    # as the dataset reader's check: finer cells mean nothing, and the per-cell score arrays grow without
-    # bound (grid_cells=100000 asked numpy for 74.5 GiB)
-    if min(grid.cell_size) < m.frame.resolution * (1 - 1e-9):
-        cut = f"cell_m {cell_m:g}" if cell_m is not None else f"grid_cells {grid.cells}"
-        raise ValueError(f"{cut} cuts the window {grid.window} into cells of "
-                         f"{min(grid.cell_size):g} m, finer than the map's {m.frame.resolution:g} m pixels")
+    # the dataset reader's check (one validator); its GridSpecError (a ValueError) names the argument
+    grid = grid_for(window, m.frame, grid_cells=grid_cells, cell_m=cell_m)
     # the window as a view of the whole map's index, as eval serves a dataset's windows: the same answer and a
     # p_2m on the evidence its tables were fitted on (a window index of the crop ranks cells near the edge
     # differently)

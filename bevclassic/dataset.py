@@ -30,7 +30,7 @@ from ._io import (WRITE_LOCK, atomic_write_text, check_not_empty, entries_beside
                   named_os_error, not_a_file)
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
-from .grid import GridSpecError, SearchGrid, grid_spec
+from .grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
 from .raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
                      read_bitmask_png, write_bitmask_png, write_image)
 
@@ -555,28 +555,33 @@ class Dataset:
 
     def window_bounds(self, sample: Sample) -> tuple[float, float, float, float]:
         _check_sample(sample)
-        frame = self.map_frame(sample.map, sample=sample)
-        if sample.window is None:
-            return frame.bounds
-        if not frame.contains(sample.window):
-            raise DatasetError(f"window {list(sample.window)} is not inside the map bounds "
-                               f"{list(frame.bounds)}", file=self.root / "samples.jsonl",
-                               line=sample.line, key="window")
-        return sample.window
+        try:
+            return window_in(sample.window, self.map_frame(sample.map, sample=sample))
+        except GridSpecError as e:
+            raise self._grid_error(sample, e) from None
 
     def grid(self, sample: Sample) -> SearchGrid:
         """The sample's search grid: its window (default: the whole map) cut into
         ``grid_cells x grid_cells`` cells, or into cells of ``cell_m`` when the header has it."""
-        bounds = self.window_bounds(sample)
-        self._check_cell_size(sample, bounds)
-        if self.header.cell_m is None:
-            return SearchGrid(bounds, self.header.grid_cells)
+        bounds = self.window_bounds(sample)  # inside its map: the window's own error first
+        cells = None if self.header.cell_m is not None else self.header.grid_cells
         try:
-            return SearchGrid.of_cell_size(bounds, self.header.cell_m)
-        except ValueError as e:
-            where = (dict(file=self.root / "samples.jsonl", line=sample.line, key="window") if sample.window
-                     else dict(file=self.path(sample.map).with_suffix(".json"), key="bounds"))
-            raise DatasetError(f"{e} (dataset.json cell_m)", **where) from None
+            return grid_for(bounds, self.map_frame(sample.map, sample=sample), grid_cells=cells,
+                            cell_m=self.header.cell_m)
+        except GridSpecError as e:  # a window's edges then, no whole multiple of cell_m
+            raise self._grid_error(sample, e, hint=" (dataset.json cell_m)") from None
+
+    def _grid_error(self, sample: Sample, e: GridSpecError, *, hint: str = "") -> DatasetError:
+        """:func:`~bevclassic.grid.grid_for`'s error where the dataset says it: a cell size in dataset.json,
+        a window on its samples.jsonl line (``hint`` after it; a sample without one searches its map's
+        bounds: the sidecar's)."""
+        if e.field != "window":  # cells finer than the map's pixels
+            where = (f" (window of samples.jsonl:{sample.line}, {sample.map})" if e.field == "grid_cells"
+                     else f" ({sample.map})")
+            return DatasetError(e.problem + where, file=self.root / "dataset.json", key=e.field)
+        if sample.window is not None:
+            return DatasetError(e.problem + hint, file=self.root / "samples.jsonl", line=sample.line, key="window")
+        return DatasetError(e.problem + hint, file=self.path(sample.map).with_suffix(".json"), key="bounds")
 
     def grid_record(self, ids: Sequence[str] | None = None) -> dict:
         """What top-1x1 / top-3x3 are measured on, as metrics.json's ``grid`` records it: ``{"grid_cells": n}``
@@ -592,26 +597,9 @@ class Dataset:
                 b = self.window_bounds(s)
             except InputError:  # named where the sample is localized; here it only has no cell size
                 continue
-            edges = ((b[2] - b[0]) / n, (b[3] - b[1]) / n)
+            edges = SearchGrid(b, n).cell_size
             lo, hi = min(lo, *edges), max(hi, *edges)
         return {"grid_cells": n, "cell_edge_m": [lo, hi] if hi > 0 else None}
-
-    def _check_cell_size(self, sample: Sample, bounds) -> None:
-        """Cells at least one map pixel wide: finer cells mean nothing, and the per-cell arrays
-        (rows x cols scores) would grow without bound (grid_cells 100000: 74.5 GiB per sample)."""
-        res = self.map_frame(sample.map, sample=sample).resolution
-        where = dict(file=self.root / "dataset.json")
-        if self.header.cell_m is not None:
-            if self.header.cell_m < res * (1 - 1e-9):
-                raise DatasetError(f"cells of {self.header.cell_m:g} m are finer than the map's {res:g} m pixels "
-                                   f"({sample.map})", key="cell_m", **where)
-            return
-        n = self.header.grid_cells
-        w, h = bounds[2] - bounds[0], bounds[3] - bounds[1]
-        if min(w, h) / n < res * (1 - 1e-9):
-            raise DatasetError(f"{n} x {n} cells cut the {w:g} m x {h:g} m window of samples.jsonl:{sample.line} "
-                               f"into cells of {min(w, h) / n:g} m, finer than the map's {res:g} m pixels "
-                               f"({sample.map})", key="grid_cells", **where)
 
     def load_window(self, sample: Sample) -> tuple[MapRaster, SearchGrid]:
         """The map crop covering the sample's search window, and the window's grid."""

@@ -11,16 +11,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import four_numbers
+from .geometry import MapFrame, four_numbers
 
-__all__ = ["SearchGrid", "GridSpecError", "grid_spec", "grid_shape"]
+__all__ = ["SearchGrid", "GridSpecError", "grid_spec", "grid_shape", "grid_for", "window_in"]
 
 
 class GridSpecError(ValueError):
-    """A ``grid_cells`` / ``cell_m`` no window can be cut by. ``field`` names the value, ``problem`` says
-    what is wrong without naming it, so that each caller names it as its user wrote it (the dataset
-    reader: dataset.json's key; ``bc.localize``, ``DatasetWriter`` and :class:`SearchGrid`: the argument,
-    as ``str(e)`` does)."""
+    """A search grid that cannot be made: a ``grid_cells`` / ``cell_m`` no window can be cut by, a window
+    outside its map, cells finer than a map pixel. ``field`` names the value (``grid_cells``, ``cell_m`` or
+    ``window``), ``problem`` says what is wrong without naming it, so that each caller names it as its user
+    wrote it (the dataset reader: the file, line and key; ``bc.localize``, ``DatasetWriter`` and
+    :class:`SearchGrid`: the argument, as ``str(e)`` does)."""
 
     def __init__(self, field: str, problem: str):
         super().__init__(f"{field}: {problem}")
@@ -76,6 +77,58 @@ def grid_spec(grid_cells=None, cell_m=None, *, pairs: bool = True,
     return n, None
 
 
+def window_in(window, frame: MapFrame) -> tuple[float, float, float, float]:
+    """``window`` (world bounds; None: the map's own) as four floats, when it lies inside the map of
+    ``frame``; GridSpecError (field ``window``) otherwise."""
+    if window is None:
+        return frame.bounds
+    w = four_numbers(window, "window")
+    if not (w[2] > w[0] and w[3] > w[1]):
+        raise GridSpecError("window", f"needs x_max > x_min and y_max > y_min, got {list(w)}")
+    if not frame.contains(w):
+        raise GridSpecError("window", f"{list(w)} is not inside the map bounds {list(frame.bounds)}")
+    return w
+
+
+def _fixed_cells(window: tuple[float, float, float, float], cell_m: float) -> tuple[int, int]:
+    """(rows, cols) of cells of edge ``cell_m`` in ``window``; GridSpecError (field ``window``) unless both
+    edges are whole multiples of it."""
+    x0, y0, x1, y1 = window
+    rows, cols = round((y1 - y0) / cell_m), round((x1 - x0) / cell_m)
+    for edge, n in ((y1 - y0, rows), (x1 - x0, cols)):
+        if n < 1 or abs(edge - n * cell_m) > 1e-6 * max(1.0, edge):
+            raise GridSpecError("window", f"{[x0, y0, x1, y1]} edge {edge:g} m is not a whole multiple of "
+                                          f"cell_m {cell_m:g} m")
+    return rows, cols
+
+
+def grid_for(window, frame: MapFrame, *, grid_cells=None, cell_m=None) -> "SearchGrid":
+    """The search grid of ``window`` (world bounds; None: the whole map) on the map of ``frame``, cut into
+    ``grid_cells`` cells (default 10; a (rows, cols) pair too) or cells of edge ``cell_m`` metres: the one
+    check of ``bc.localize`` and the dataset reader.
+
+    Raises GridSpecError naming the field: a bad ``grid_cells`` / ``cell_m`` (see :func:`grid_spec`); a
+    window outside the map (``window``); cells finer than a map pixel (``grid_cells`` / ``cell_m``: finer
+    cells mean nothing, and the per-cell score arrays grow without bound, grid_cells 100000 asked numpy for
+    74.5 GiB); window edges that are no whole multiples of ``cell_m`` (``window``)."""
+    cells, cell_m = grid_spec(grid_cells, cell_m)
+    bounds = window_in(window, frame)
+    x0, y0, x1, y1 = bounds
+    res = frame.resolution
+    if cell_m is not None:
+        if cell_m < res * (1 - 1e-9):
+            raise GridSpecError("cell_m", f"cells of {cell_m:g} m are finer than the map's {res:g} m pixels")
+        return SearchGrid(bounds, _fixed_cells(bounds, cell_m))
+    rows, cols = grid_shape(cells)
+    w, h = x1 - x0, y1 - y0
+    edge = min(w / cols, h / rows)
+    if edge < res * (1 - 1e-9):
+        raise GridSpecError("grid_cells", f"{rows} x {cols} cells cut the {w:g} m x {h:g} m window "
+                                          f"{list(bounds)} into cells of {edge:g} m, finer "
+                                          f"than the map's {res:g} m pixels")
+    return SearchGrid(bounds, cells)
+
+
 @dataclass(frozen=True)
 class SearchGrid:
     """A search window in world metres cut into ``rows x cols`` equal cells.
@@ -98,16 +151,11 @@ class SearchGrid:
     @classmethod
     def of_cell_size(cls, window, cell_m: float) -> "SearchGrid":
         """Cells of a fixed edge ``cell_m``: ``round(height / cell_m)`` rows x ``round(width /
-        cell_m)`` columns. Raises ValueError unless ``cell_m`` is a positive number (GridSpecError) and both
+        cell_m)`` columns. Raises GridSpecError (a ValueError) unless ``cell_m`` is a positive number and both
         edges are whole multiples of it."""
-        x0, y0, x1, y1 = four_numbers(window, "window")
+        window = four_numbers(window, "window")
         _, cell_m = grid_spec(cell_m=cell_m)
-        rows, cols = round((y1 - y0) / cell_m), round((x1 - x0) / cell_m)
-        for edge, n in ((y1 - y0, rows), (x1 - x0, cols)):
-            if n < 1 or abs(edge - n * cell_m) > 1e-6 * max(1.0, edge):
-                raise ValueError(f"window {[x0, y0, x1, y1]} edge {edge:g} m is not a whole multiple of "
-                                 f"cell_m {cell_m:g} m")
-        return cls((x0, y0, x1, y1), (rows, cols))
+        return cls(window, _fixed_cells(window, cell_m))
 
     @property
     def rows(self) -> int:

@@ -272,8 +272,9 @@ def test_api_localize_refuses_cells_finer_than_pixels_and_overrides_that_are_no_
     m, q = ds.load_map(s.map), ds.load_query(s)
     r = bc.localize(q, m, window=s.window, grid_cells=10)
     assert r.ok and np.hypot(r.pose.x - s.pose.x, r.pose.y - s.pose.y) < 2
-    with pytest.raises(ValueError, match="grid_cells 100000 cuts the window .* into cells of 0.005 m, finer than "
-                                         "the map's 0.5 m pixels"):
+    with pytest.raises(ValueError, match=r"grid_cells: 100000 x 100000 cells cut the 500 m x 500 m window "
+                                         r"\[300.0, 0.0, 800.0, 500.0\] into cells of 0.005 m, finer than the map's "
+                                         r"0.5 m pixels"):
         bc.localize(q, m, window=s.window, grid_cells=100000)  # was: MemoryError, 74.5 GiB
     assert bc.localize(q, m, window=s.window, grid_cells=1000).cell is not None  # 0.5 m cells: at the limit
     with pytest.raises(ConfigError, match="overrides must be a mapping"):

@@ -116,7 +116,7 @@ def test_localize_cuts_the_window_into_cells_of_cell_m(tmp_path):
         bc.localize(ds.load_query(s), m, grid_cells=10, cell_m=50)
     with pytest.raises(ValueError, match="edge 200 m is not a whole multiple of cell_m 70 m"):
         bc.localize(ds.load_query(s), m, cell_m=70)
-    with pytest.raises(ValueError, match="cell_m 0.1 cuts the window .* finer than the map's 0.5 m pixels"):
+    with pytest.raises(ValueError, match="cell_m: cells of 0.1 m are finer than the map's 0.5 m pixels"):
         bc.localize(ds.load_query(s), m, cell_m=0.1)
     with pytest.raises(ValueError, match="cell_m: must be a positive number"):
         bc.localize(ds.load_query(s), m, cell_m="50")

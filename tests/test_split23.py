@@ -63,3 +63,50 @@ def test_a_settings_file_error_is_an_input_error_and_a_config_error_naming_file_
     (tmp_path / "folder.json").mkdir()
     with pytest.raises(ConfigError, match="is a folder, not a settings file"):
         load_config_json(tmp_path / "folder.json")
+
+
+# --- one search-grid check: bc.localize and the dataset reader -----------------------------------------
+@pytest.mark.parametrize("kwargs,field,fragment", [
+    (dict(window=(900, 2000, 1100, 2200)), "window", "is not inside the map bounds [1000.0, 2000.0, 1300.0, 2200.0]"),
+    (dict(window=(1200, 2000, 1000, 2200)), "window", "needs x_max > x_min"),
+    (dict(grid_cells=1000), "grid_cells", "1000 x 1000 cells cut the 300 m x 200 m window"),
+    (dict(cell_m=70), "window", "edge 200 m is not a whole multiple of cell_m 70 m"),
+    (dict(cell_m=0.1), "cell_m", "cells of 0.1 m are finer than the map's 0.5 m pixels"),
+])
+def test_localize_grid_errors_name_their_argument(tmp_path, kwargs, field, fragment):
+    import bevclassic as bc
+    from bevclassic.grid import GridSpecError
+
+    ds = bc.Dataset(_hand_made(tmp_path / "d"))
+    s = ds["s1"]
+    # a plain ValueError before, in words of its own ("window ... is not inside", "cell_m 0.1 cuts the window")
+    with pytest.raises(GridSpecError) as e:
+        bc.localize(ds.load_query(s), ds.load_map(s.map), **kwargs)
+    assert e.value.field == field and fragment in e.value.problem, e.value
+
+
+def test_the_dataset_reader_says_the_grid_problem_of_bc_localize_with_its_file_and_key(tmp_path):
+    import bevclassic as bc
+    from bevclassic.errors import DatasetError
+    from bevclassic.grid import GridSpecError
+
+    root = _hand_made(tmp_path / "d")
+    head = json.loads((root / "dataset.json").read_text())
+    head.pop("grid_cells")
+    (root / "dataset.json").write_text(json.dumps(dict(head, cell_m=0.1)))
+    ds = bc.Dataset(root)
+    s = ds["s1"]
+    with pytest.raises(GridSpecError) as api:
+        bc.localize(ds.load_query(s), ds.load_map(s.map), cell_m=0.1)
+    with pytest.raises(DatasetError) as reader:
+        ds.grid(s)
+    assert (reader.value.file, reader.value.key) == (str(root / "dataset.json"), "cell_m")
+    assert reader.value.reason == f"{api.value.problem} (maps/town.png)"
+
+
+def test_grid_record_cell_edges_are_the_grids_own(tmp_path):
+    import bevclassic as bc
+
+    ds = bc.Dataset(_hand_made(tmp_path / "d"))
+    assert ds.grid_record() == {"grid_cells": 10, "cell_edge_m": [20.0, 30.0]}
+    assert ds.grid(ds["s1"]).cell_size == (30.0, 20.0)
