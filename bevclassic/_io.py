@@ -17,7 +17,7 @@ from typing import Any, Sequence
 
 from .errors import BevError, InputError
 
-__all__ = ["load_json", "json_loads", "not_a_file", "atomic_write_bytes", "atomic_write_text", "named_os_error",
+__all__ = ["load_json", "json_loads", "not_a_file", "atomic_writer", "atomic_write_bytes", "atomic_write_text", "named_os_error",
            "is_empty_path", "check_not_empty", "empty_path_message", "check_out_dir", "check_out_file", "FolderLock",
            "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
@@ -104,23 +104,20 @@ def named_os_error(e: OSError, path: str | Path, hint: str = "") -> OSError:
     return OSError(e.errno, f"{e.strerror or e}{hint}", str(path))
 
 
-def atomic_write_bytes(path: str | Path, data: bytes, *, sync: bool = True) -> None:
-    """Replace ``path`` with ``data`` so that a reader (or a crash) sees the old file or the
-    new one, never a mix: temp file in the same folder, fsync, ``os.replace``, fsync the folder.
-    An error names ``path`` (the earlier file is kept). ``sync=False`` leaves out the two fsyncs
-    (the rename alone keeps a reader from a torn file; a dataset's thousands of PNGs took 6 ms
-    more each)."""
+@contextlib.contextmanager
+def atomic_writer(path: str | Path, *, sync: bool = True, hint: str = " (the file there, if any, is unchanged)"):
+    """A binary handle whose bytes replace ``path`` when the ``with`` block ends without an error, so that a
+    reader (or a crash) sees the old file or the new one, never a mix: a temp file of a unique name in the same
+    folder, fsync, ``os.replace``, fsync the folder. The file keeps the mode of the one it replaces (else what
+    ``open`` would give a new one). On an error the temp file goes and the earlier file is kept; an OSError
+    (of the block's writes too: a full disk) names ``path``, ``hint`` after the reason. ``sync=False`` leaves
+    out the two fsyncs (the rename alone keeps a reader from a torn file; a dataset's thousands of PNGs took
+    6 ms more each)."""
     path = Path(path)
     try:
-        _atomic_write(path, data, sync)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     except OSError as e:
-        raise named_os_error(e, path, " (the file there, if any, is unchanged)") from None
-    if sync:
-        _fsync_dir(path.parent)
-
-
-def _atomic_write(path: Path, data: bytes, sync: bool) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        raise named_os_error(e, path, hint) from None
     try:
         # mkstemp makes the file private (0600): metrics.json, config.json and a rewritten
         # predictions.jsonl of a shared run folder were unreadable by the team. The replaced
@@ -132,17 +129,28 @@ def _atomic_write(path: Path, data: bytes, sync: bool) -> None:
             mode = 0o666 & ~_umask()
         os.chmod(tmp, mode)
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            yield f
             if sync:
                 f.flush()
                 os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(e, OSError):
+            raise named_os_error(e, path, hint) from None
         raise
+    if sync:
+        _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, *, sync: bool = True) -> None:
+    """Replace ``path`` with ``data`` atomically (:func:`atomic_writer`): an error names ``path`` (the earlier
+    file is kept)."""
+    with atomic_writer(path, sync=sync) as f:
+        f.write(data)
 
 
 def atomic_write_text(path: str | Path, text: str, *, sync: bool = True) -> None:

@@ -25,14 +25,13 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from ._io import named_os_error, open_lock, take_lock
+from ._io import atomic_writer, open_lock, take_lock
 from .errors import InputError
 from .limits import Limit
 from .raster import MapRaster
@@ -180,17 +179,9 @@ def save_index(path: str | Path, index, key: str, *, about: dict | None = None) 
             "arrays": {k: [list(v.shape), v.dtype.str] for k, v in arrays.items()}}
     if about is not None:
         meta["about"] = about
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; the cache is shared by workers and users
-        os.replace(tmp, path)
-    except BaseException as e:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(e, OSError):  # `index --out` on a full disk said only "File too large"
-            raise named_os_error(e, path, " (nothing written)") from None
-        raise
+    # no fsync: the cache rebuilds a torn or corrupt file (MapIndexStore), and `index --out` is re-run
+    with atomic_writer(path, sync=False, hint=" (nothing written)") as fh:
+        np.savez(fh, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
     return path
 
 

@@ -110,3 +110,50 @@ def test_grid_record_cell_edges_are_the_grids_own(tmp_path):
     ds = bc.Dataset(_hand_made(tmp_path / "d"))
     assert ds.grid_record() == {"grid_cells": 10, "cell_edge_m": [20.0, 30.0]}
     assert ds.grid(ds["s1"]).cell_size == (30.0, 20.0)
+
+
+# --- one atomic writer ------------------------------------------------------------------------------
+class _TinyIndex:
+    method = "tiny"
+
+    def meta(self) -> dict:
+        return {"method": self.method}
+
+    def arrays(self) -> dict:
+        import numpy as np
+
+        return {"a": np.arange(6, dtype=np.float32).reshape(2, 3)}
+
+
+def test_save_index_writes_through_the_one_atomic_writer(tmp_path):
+    import os
+    import stat
+
+    import numpy as np
+
+    from bevclassic.mapindex import is_index_file, save_index
+
+    path = save_index(tmp_path / "m.npz", _TinyIndex(), "k")
+    assert is_index_file(path) and np.load(path)["a"].tolist() == [[0, 1, 2], [3, 4, 5]]
+    os.chmod(path, 0o600)  # a private cache: mapindex wrote 0644 over it, its own chmod beside _io's
+    save_index(path, _TinyIndex(), "k2")
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+
+
+def test_atomic_writer_keeps_the_old_file_and_no_temp_file_when_the_block_fails(tmp_path):
+    from bevclassic._io import atomic_writer
+
+    path = tmp_path / "f.bin"
+    path.write_bytes(b"old")
+    with pytest.raises(OSError, match=r"No space left on device \(nothing written\).*f\.bin"):
+        with atomic_writer(path, hint=" (nothing written)") as f:
+            f.write(b"new, half")
+            raise OSError(28, "No space left on device")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_writer(path) as f:
+            f.write(b"new, half")
+            raise KeyboardInterrupt
+    assert path.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["f.bin"]
+    with atomic_writer(path, sync=False) as f:
+        f.write(b"new")
+    assert path.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["f.bin"]
