@@ -53,7 +53,7 @@ import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -64,7 +64,7 @@ from .dataset import (DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample,
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
 __all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",
-           "check_run_folder", "read_run_config", "is_run_config", "versions", "one_thread_per_worker",
+           "check_run_folder", "read_run_config", "is_run_config", "versions", "pool_map", "one_thread_per_worker",
            "die_with_parent", "stop_workers", "MAX_CELL_SCORES", "TOP_CELLS"]
 
 CONFIG_FILE = "config.json"
@@ -213,11 +213,10 @@ def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, loc
     _STATE.update(_open_state(dataset_dir, config, allow_outside, localizer))
 
 
-def _init_worker(dataset_dir: str, config: dict, parent_pid: int, allow_outside: bool = False,
+def _init_worker(dataset_dir: str, config: dict, allow_outside: bool = False,
                  limits: Mapping[str, str] | None = None) -> None:
-    """Pool initializer: tie the worker's life to the parent's, take the parent's limits (``limits.overrides``),
-    then open the state."""
-    die_with_parent(parent_pid)
+    """Pool initializer (after :func:`pool_map` tied the worker's life to the parent's): take the parent's
+    limits (``limits.overrides``), then open the state."""
     os.environ.update(limits or {})  # this process is ours: its environment carries them to every reader
     _init_state(dataset_dir, config, allow_outside)
 
@@ -931,48 +930,81 @@ def one_thread_per_worker():
                 os.environ[k] = v
 
 
-def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: PredictionWriter,
-              on_result, allow_outside: bool = False) -> None:
+def _init_pool_process(parent_pid: int, initializer, initargs) -> None:
+    die_with_parent(parent_pid)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def pool_map(fn: Callable, items: Sequence, workers: int, *, initializer: Callable | None = None,
+             initargs: tuple = (), ordered: bool = True, died: str = "a worker process died") -> Iterator:
+    """``fn(item)`` of every item, computed by ``workers`` processes: yielded in the order of ``items``
+    (``ordered``) or as they finish. The one process pool of the library and its benchmarks:
+
+    ``spawn``, not fork (fork after OpenCV / BLAS threads ran can deadlock; a script must guard its entry
+    point with ``if __name__ == "__main__":``); one BLAS / OpenMP thread per worker; workers that exit when
+    this process dies, however it dies (:func:`die_with_parent`, then ``initializer(*initargs)``); two items
+    per worker in flight, the rest handed out as they finish (memory stays bounded by the results waiting to
+    be yielded); a dead worker raised as :class:`~bevclassic.errors.WorkerDiedError` (the executor, unlike
+    ``multiprocessing.Pool``, says so instead of respawning it forever), ``died`` its message; an interrupt
+    (or any error) stops the workers at once (:func:`stop_workers`)."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    chunks = chunk_ids(ids, workers)
+    items = list(items)
     with one_thread_per_worker():
-        # spawn, not fork: fork after OpenCV / BLAS threads ran can deadlock. The executor
-        # (unlike multiprocessing.Pool) raises BrokenProcessPool when a worker dies instead
-        # of respawning it forever.
-        from .limits import overrides
-
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                 initargs=(root, cfg, os.getpid(), allow_outside, overrides())) as ex:
-            pending = set()
-            queue = iter(chunks)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_pool_process,
+                                 initargs=(os.getpid(), initializer, initargs)) as ex:
+            queue = iter(enumerate(items))
+            pending: dict = {}
+            finished: dict[int, object] = {}
+            following = 0  # the next index to yield when ordered
             try:
-                for c in queue:  # keep two chunks per worker in flight, hand out the rest in order
-                    pending.add(ex.submit(_localize_chunk, c))
+                for k, it in queue:
+                    pending[ex.submit(fn, it)] = k
                     if len(pending) >= 2 * workers:
                         break
                 while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        for pred in fut.result():
-                            writer.write(pred)
-                            if on_result:
-                                on_result(pred)
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in sorted(done, key=pending.get):
+                        k = pending.pop(fut)
+                        result = fut.result()
                         nxt = next(queue, None)
                         if nxt is not None:
-                            pending.add(ex.submit(_localize_chunk, nxt))
+                            pending[ex.submit(fn, nxt[1])] = nxt[0]
+                        if not ordered:
+                            yield result
+                            continue
+                        finished[k] = result
+                        while following in finished:
+                            yield finished.pop(following)
+                            following += 1
             except BrokenProcessPool as e:
-                raise WorkerDiedError("an eval worker process died (out of memory, a crash in a native "
-                                      "library, or a script calling evaluate(workers > 1) without an "
-                                      "`if __name__ == '__main__':` guard); finished samples are kept in "
-                                      "predictions.jsonl, re-run to resume") from e
+                raise WorkerDiedError(died) from e
             except BaseException:
                 for fut in pending:
                     fut.cancel()
                 stop_workers(ex)
                 raise
+
+
+def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: PredictionWriter,
+              on_result, allow_outside: bool = False) -> None:
+    from .limits import overrides
+
+    died = ("an eval worker process died (out of memory, a crash in a native library, or a script calling "
+            "evaluate(workers > 1) without an `if __name__ == '__main__':` guard); finished samples are kept in "
+            "predictions.jsonl, re-run to resume")
+    # chunks of window-ordered ids: a worker holds one map window (and its index) at a time
+    results = pool_map(_localize_chunk, chunk_ids(ids, workers), workers, initializer=_init_worker,
+                       initargs=(root, cfg, allow_outside, overrides()), ordered=False, died=died)
+    with contextlib.closing(results):  # an error here (a lost lock, a full disk) stops the workers at once
+        for preds in results:
+            for pred in preds:
+                writer.write(pred)
+                if on_result:
+                    on_result(pred)
 
 
 def _seconds(v) -> float | None:

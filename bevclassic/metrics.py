@@ -51,7 +51,7 @@ from .grid import SearchGrid
 __all__ = ["RECALL_M", "SCALE", "HEADING_DEG", "SPLITS", "P_THRESHOLDS", "ECE_BINS", "SampleScore",
            "score_sample", "aggregate", "integrity", "reliability_bins", "ece", "ece_if_calibrated",
            "coverage_precision_curve",
-           "score", "score_files", "iou"]
+           "score", "score_files", "iou", "iou_counts"]
 
 RECALL_M: tuple[float, ...] = (1.0, 2.0, 5.0, 10.0)
 SCALE = 200.0 / 30.0
@@ -114,18 +114,24 @@ class SampleScore:
                 "pose_error_m": f(self.pose_error_m)}
 
 
-def iou(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None = None, *,
-        empty: float = float("nan")) -> float:
-    """Intersection over union of two boolean masks, counted inside ``region`` (default:
-    everywhere); ``empty`` when the union is empty there. Pool several samples by stacking them.
-    """
+def iou_counts(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None = None) -> tuple[int, int]:
+    """(intersection, union) pixel counts of two boolean masks, counted inside ``region`` (default:
+    everywhere): IoUs pooled over samples sum these (or stack the masks, :func:`iou`)."""
     pred, gt = np.asarray(pred, bool), np.asarray(gt, bool)
     both, either = pred & gt, pred | gt
     if region is not None:
         region = np.asarray(region, bool)
         both, either = both & region, either & region
-    union = int(either.sum())
-    return float(int(both.sum()) / union) if union else float(empty)
+    return int(both.sum()), int(either.sum())
+
+
+def iou(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None = None, *,
+        empty: float = float("nan")) -> float:
+    """Intersection over union of two boolean masks, counted inside ``region`` (default:
+    everywhere); ``empty`` when the union is empty there. Pool several samples by stacking them.
+    """
+    both, union = iou_counts(pred, gt, region)
+    return float(both / union) if union else float(empty)
 
 
 def score_sample(sample: Sample, grid: SearchGrid, pred: Prediction | None) -> SampleScore:

@@ -217,10 +217,7 @@ def one_thread() -> None:
     cv2.setNumThreads(1)
 
 
-def _init_pool_worker(parent_pid: int, initializer, initargs) -> None:
-    from bevclassic.evaluation import die_with_parent
-
-    die_with_parent(parent_pid)
+def _init_pool_worker(initializer, initargs) -> None:
     one_thread()
     if initializer is not None:
         initializer(*initargs)
@@ -230,11 +227,10 @@ def pool_map(fn: Callable, items: Iterable, workers: int = 1, *, initializer: Ca
              initargs: tuple = ()) -> Iterator:
     """``fn(item)`` for every item, yielded in the order of ``items``.
 
-    ``workers > 1``: the evaluation runner's pool discipline (``bevclassic.evaluation``):
-    ``spawn`` processes (a script must guard its entry point with
-    ``if __name__ == "__main__":``), BLAS / OpenMP / OpenCV at one thread each, workers
-    that exit with this process, a dead worker raised as an error, an interrupt stopping
-    the workers at once. ``workers == 1`` runs in this process (``initializer`` first).
+    ``workers > 1``: the library's pool (``bevclassic.evaluation.pool_map``: ``spawn`` processes, so a
+    script must guard its entry point with ``if __name__ == "__main__":``; BLAS / OpenMP / OpenCV at one
+    thread each, workers that exit with this process, a dead worker raised as ``WorkerDiedError``, an
+    interrupt stopping the workers at once). ``workers == 1`` runs in this process (``initializer`` first).
     There is no cap: the caller's ``workers`` is what runs.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -249,28 +245,11 @@ def _pool_iter(fn, items: list, workers: int, initializer, initargs) -> Iterator
         for it in items:
             yield fn(it)
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
+    from bevclassic.evaluation import pool_map as library_pool_map
 
-    from bevclassic.evaluation import one_thread_per_worker, stop_workers
-
-    with one_thread_per_worker():
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_pool_worker,
-                                 initargs=(os.getpid(), initializer, initargs)) as ex:
-            futures = [ex.submit(fn, it) for it in items]
-            try:
-                for fut in futures:
-                    yield fut.result()
-            except BrokenProcessPool as e:
-                raise RuntimeError("a benchmark worker process died (out of memory, a crash in a native "
-                                   "library, or a script without an `if __name__ == '__main__':` "
-                                   "guard)") from e
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                stop_workers(ex)
-                raise
+    yield from library_pool_map(fn, items, workers, initializer=_init_pool_worker, initargs=(initializer, initargs),
+                                died="a benchmark worker process died (out of memory, a crash in a native "
+                                     "library, or a script without an `if __name__ == '__main__':` guard)")
 
 
 # --- numbers and tables --------------------------------------------------------------------
@@ -340,13 +319,11 @@ def markdown_table(columns: Sequence[Column | str], rows: Iterable) -> list[str]
 
 
 def iou_counts(pred: np.ndarray, gt: np.ndarray, region: np.ndarray | None = None) -> tuple[int, int]:
-    """(intersection, union) pixel counts of two boolean masks, inside ``region`` if given: for
-    IoUs pooled over samples by summing counts (one IoU: ``bevclassic.metrics.iou``)."""
-    if region is not None:
-        pred, gt = pred & region, gt & region
-    return int((pred & gt).sum()), int((pred | gt).sum())
+    """``bevclassic.metrics.iou_counts``: (intersection, union) pixel counts of two boolean masks inside
+    ``region``, for IoUs pooled over samples by summing counts."""
+    from bevclassic.metrics import iou_counts as counts
 
-
+    return counts(pred, gt, region)
 
 
 # --- reproduce / version header ------------------------------------------------------------

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-
+from _eval_modules import load_eval
 from test_dataset import _hand_made
 
 
@@ -157,3 +157,46 @@ def test_atomic_writer_keeps_the_old_file_and_no_temp_file_when_the_block_fails(
     with atomic_writer(path, sync=False) as f:
         f.write(b"new")
     assert path.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["f.bin"]
+
+
+# --- one process pool, one IoU kernel ----------------------------------------------------------------
+def _die_on_two(x):  # runs in a pool worker: the process dies as the OOM killer would end it
+    import os
+
+    if x == 2:
+        os._exit(9)
+    return x
+
+
+def _square_late_first(x):
+    import time
+
+    time.sleep(0.3 if x == 0 else 0.0)
+    return x * x
+
+
+def test_the_benchmarks_pool_is_the_librarys_and_a_dead_worker_is_its_error(monkeypatch):
+    from bevclassic.errors import WorkerDiedError
+    from bevclassic.evaluation import pool_map
+
+    C = load_eval("_common")
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "eval"))  # the workers import it
+    assert list(C.pool_map(_square_late_first, range(5), 2)) == [0, 1, 4, 9, 16]
+    # as they finish: the slow first item comes last
+    got = list(pool_map(_square_late_first, range(5), 2, ordered=False))
+    assert sorted(got) == [0, 1, 4, 9, 16] and got[-1] == 0
+    # the benchmarks' own pool raised a RuntimeError of its own words, the library WorkerDiedError
+    with pytest.raises(WorkerDiedError, match="a benchmark worker process died"):
+        list(C.pool_map(_die_on_two, range(4), 2))
+
+
+def test_eval_iou_counts_are_the_metrics_ones():
+    import numpy as np
+
+    from bevclassic.metrics import iou, iou_counts
+
+    rng = np.random.default_rng(3)
+    a, b, region = (rng.random((3, 40, 40)) < 0.4 for _ in range(3))
+    both, union = iou_counts(a, b, region)
+    assert (both, union) == (int((a & b & region).sum()), int(((a | b) & region).sum()))
+    assert load_eval("_common").iou_counts(a, b, region) == (both, union) and iou(a, b, region) == both / union
