@@ -296,7 +296,14 @@ def _check_sensors(s, *, file, line):
             _matrix(rec["T_ego_lidar"], 4, file=file, line=line, key=f"{k}.T_ego_lidar")
         if "rel_pose" in rec:  # absent: placed by ICP; null is refused by the segmenter, so here too
             Pose2D.from_dict(rec["rel_pose"], key=f"{k}.rel_pose", file=file, line=line)
-    cams = s.get("cameras", [])
+    check_camera_records(s.get("cameras", []), file=file, line=line)
+
+
+def check_camera_records(cams, *, file=None, line: int | None = None) -> list:
+    """A sample's ``sensors.cameras``, checked: a list of objects with ``name``, ``image`` (a path string),
+    ``K`` (3x3 intrinsics) and ``T_ego_cam`` (a 4x4 rigid transform); DatasetError naming ``file``, ``line``
+    and the key otherwise. The one check of a camera record: the reader's, and the camera rig's
+    (:func:`~bevclassic.camera.rig.cameras_from_sensors`)."""
     if not isinstance(cams, list):
         raise DatasetError("must be a list", file=file, line=line, key="sensors.cameras")
     for j, c in enumerate(cams):
@@ -310,6 +317,7 @@ def _check_sensors(s, *, file, line):
             raise DatasetError(f"must be a path string, got {c['image']!r}", file=file, line=line, key=f"{k}.image")
         _matrix(c["K"], 3, file=file, line=line, key=f"{k}.K")
         _matrix(c["T_ego_cam"], 4, file=file, line=line, key=f"{k}.T_ego_cam")
+    return cams
 
 
 #: the largest first map whose class bits :meth:`Dataset.preflight` decodes (transient, ~7 B/px)

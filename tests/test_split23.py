@@ -200,3 +200,29 @@ def test_eval_iou_counts_are_the_metrics_ones():
     both, union = iou_counts(a, b, region)
     assert (both, union) == (int((a & b & region).sum()), int(((a | b) & region).sum()))
     assert load_eval("_common").iou_counts(a, b, region) == (both, union) and iou(a, b, region) == both / union
+
+
+# --- a camera record is checked once ---------------------------------------------------------------------
+@pytest.mark.parametrize("change,key,fragment", [
+    (dict(K=[["1266", 0, 816], [0, 1266, 491], [0, 0, 1]]), "sensors.cameras[0].K", "matrix of numbers"),
+    (dict(image=""), "sensors.cameras[0].image", "must be a path string"),
+    (dict(T_ego_cam=None), "sensors.cameras[0].T_ego_cam", "matrix of numbers"),
+])
+def test_the_camera_rig_checks_a_camera_record_as_the_dataset_reader_does(tmp_path, change, key, fragment):
+    import numpy as np
+
+    from bevclassic.camera.rig import cameras_from_sensors
+    from bevclassic.dataset import Sample
+    from bevclassic.errors import DatasetError
+
+    T = np.eye(4)
+    T[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    cam = dict({"name": "front", "image": "front.png", "K": [[1266, 0, 816], [0, 1266, 491], [0, 0, 1]],
+                "T_ego_cam": T.tolist()}, **change)
+    where = dict(file=tmp_path / "samples.jsonl", line=3)
+    with pytest.raises(DatasetError) as reader:
+        Sample.from_dict({"id": "a", "map": "m.png", "sensors": {"cameras": [cam]}}, **where)
+    # the rig had a second list of required keys and let numeric strings and an empty image through
+    with pytest.raises(DatasetError) as rig:
+        cameras_from_sensors({"cameras": [cam]}, tmp_path, file_for_errors=where["file"], line=3, load_images=False)
+    assert str(rig.value) == str(reader.value) and rig.value.key == key and fragment in rig.value.reason

@@ -314,18 +314,14 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
     -------
     list of (Camera, (H, W, 3) uint8 RGB image or None)
     """
-    cams = sensors.get("cameras", []) if isinstance(sensors, Mapping) else None
-    if not isinstance(cams, list):
-        raise InputError("must be a list", file=file_for_errors, line=line, key="sensors.cameras")
+    from ..dataset import check_camera_records
+
+    cams = check_camera_records(sensors.get("cameras", []) if isinstance(sensors, Mapping) else None,
+                                file=file_for_errors, line=line)
     root = Path(root) if root is not None else Path(".")
     out = []
     for j, c in enumerate(cams):
         k = f"sensors.cameras[{j}]"
-        if not isinstance(c, Mapping):
-            raise InputError("must be an object", file=file_for_errors, line=line, key=k)
-        for req in ("name", "image", "K", "T_ego_cam"):
-            if req not in c:
-                raise InputError("missing required key", file=file_for_errors, line=line, key=f"{k}.{req}")
         img = None
         if load_images:
             img = read_image(root / c["image"], key=f"{k}.image", file_for_errors=file_for_errors, line=line)
