@@ -13,13 +13,14 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
-from .errors import BevError, InputError
+from .errors import BevError, DatasetError, InputError
 
-__all__ = ["load_json", "json_loads", "not_a_file", "atomic_writer", "atomic_write_bytes", "atomic_write_text", "named_os_error",
-           "is_empty_path", "check_not_empty", "empty_path_message", "check_out_dir", "check_out_file", "FolderLock",
-           "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
+__all__ = ["load_json", "json_loads", "read_jsonl", "MAX_LINE_BYTES", "not_a_file", "atomic_writer",
+           "atomic_write_bytes", "atomic_write_text", "named_os_error", "is_empty_path", "check_not_empty",
+           "empty_path_message", "check_out_dir", "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE",
+           "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
 
 
 def _json_int(text: str) -> int | float:
@@ -66,6 +67,38 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
         raise error(f"not a UTF-8 text file ({e.reason})", file=path) from None
     except RecursionError:
         raise error("JSON nested too deeply", file=path) from None
+
+
+#: the longest line read_jsonl reads: a wrong file without newlines is not read into memory whole
+MAX_LINE_BYTES = 64 * 2 ** 20
+
+
+def read_jsonl(path: str | Path, *, error: type[InputError] = DatasetError) -> Iterator[tuple[int, Any]]:
+    """Yield (line number, parsed object) for each non-blank line of a JSON-lines file (samples.jsonl,
+    predictions.jsonl); a missing file, a line too long, non-UTF-8 bytes or bad JSON raise ``error`` naming the
+    file and the line."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(not_a_file(path), file=path)
+    with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
+        cap = MAX_LINE_BYTES
+        for i, raw in enumerate(iter(lambda: f.readline(cap + 1), b""), 1):
+            if len(raw) > cap:
+                raise error(f"line longer than {cap} bytes: not a JSON-lines file?", file=path, line=i)
+            if i == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a byte-order mark some editors write
+                raw = raw[3:]
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise error(f"not UTF-8 text ({e.reason} at byte {e.start + 1})", file=path, line=i) from None
+            if not text.strip():
+                continue
+            try:
+                yield i, json_loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
+            except json.JSONDecodeError as e:
+                raise error(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
+            except RecursionError:
+                raise error("JSON nested too deeply", file=path, line=i) from None
 
 
 # --- atomic rewrite -----------------------------------------------------------------------

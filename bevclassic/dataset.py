@@ -1,4 +1,4 @@
-"""Dataset format version 1: reader, writer, validator, and predictions I/O.
+"""Dataset format version 1: reader, writer and validator (predictions: :mod:`bevclassic.predictions`).
 
 The format (``docs/dataset-format.md`` of the project, restated in README.md)::
 
@@ -20,17 +20,20 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ._io import (WRITE_LOCK, atomic_write_text, check_not_empty, entries_besides_locks, json_loads, listing, load_json,
+from ._io import (WRITE_LOCK, atomic_write_text, check_not_empty, entries_besides_locks, listing, load_json,
                   named_os_error, not_a_file)
+# the JSON-lines reader and the predictions format, kept importable from here (README, scripts, plugins do)
+from ._io import MAX_LINE_BYTES, read_jsonl  # noqa: F401
 from .errors import DatasetError, InputError
 from .geometry import EgoFrame, MapFrame, Pose2D
 from .grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
+from .predictions import DIGEST_KEY, Hypothesis, Prediction, PredictionWriter, read_predictions  # noqa: F401
 from .raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
                      read_bitmask_png, write_bitmask_png, write_image)
 
@@ -52,12 +55,6 @@ def _num(v, *, file, line, key, positive=False) -> float:
     if positive and v <= 0:
         raise DatasetError(f"must be positive, got {v!r}", file=file, line=line, key=key)
     return float(v)
-
-
-def _whole(v):
-    """A JSON number that is a whole number as an int (``10.0`` is ``10`` in JSON's data model, and
-    writers such as numpy's floats or JavaScript give it so); anything else as it is."""
-    return int(v) if isinstance(v, float) and v.is_integer() else v
 
 
 def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:
@@ -89,37 +86,6 @@ def _matrix(v, n, *, file, line, key) -> np.ndarray:
     if problem:
         raise DatasetError(problem, file=file, line=line, key=key)
     return m
-
-
-#: the longest line read_jsonl reads: a wrong file without newlines is not read into memory whole
-MAX_LINE_BYTES = 64 * 2 ** 20
-
-
-def read_jsonl(path: Path) -> Iterator[tuple[int, Any]]:
-    """Yield (line number, parsed object) for each non-blank line; bad JSON names the line."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(not_a_file(path), file=path)
-    with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
-        cap = MAX_LINE_BYTES
-        for i, raw in enumerate(iter(lambda: f.readline(cap + 1), b""), 1):
-            if len(raw) > cap:
-                raise DatasetError(f"line longer than {cap} bytes: not a JSON-lines file?", file=path, line=i)
-            if i == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a byte-order mark some editors write
-                raw = raw[3:]
-            try:
-                text = raw.decode("utf-8")
-            except UnicodeDecodeError as e:
-                raise DatasetError(f"not UTF-8 text ({e.reason} at byte {e.start + 1})", file=path,
-                                   line=i) from None
-            if not text.strip():
-                continue
-            try:
-                yield i, json_loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
-            except json.JSONDecodeError as e:
-                raise DatasetError(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
-            except RecursionError:
-                raise DatasetError("JSON nested too deeply", file=path, line=i) from None
 
 
 # --- data model ------------------------------------------------------------------------
@@ -1180,218 +1146,3 @@ class DatasetWriter:
         elif not self._f.closed:  # unfinished: stays samples.jsonl.part, which no reader takes
             self._f.close()
             self._release()
-
-
-# --- predictions -----------------------------------------------------------------------
-@dataclass(frozen=True)
-class Hypothesis:
-    """A pose the localizer could not rule out, with its own probability of being within 2 m."""
-
-    pose: Pose2D
-    p_2m: float
-
-    def to_dict(self) -> dict:
-        return {"pose": self.pose.to_dict(), "p_2m": float(self.p_2m)}
-
-
-def _probability(v, *, key, **where) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= float(v) <= 1.0):
-        raise InputError(f"must be a number in [0, 1], got {v!r}", key=key, **where)
-    return float(v)
-
-
-#: the keys of a prediction line the format defines; the others are kept in ``Prediction.extra``
-_FORMAT_KEYS = frozenset({"id", "cell", "pose", "score", "ok", "time_s", "p_2m", "hypotheses"})
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """One line of predictions.jsonl.
-
-    ``p_2m`` is the calibrated probability that ``pose`` is within 2 m of the truth
-    (None when the producer wrote none: the integrity metrics are then absent, not
-    zero); ``hypotheses`` are other poses the localizer could not rule out, best first.
-    """
-
-    id: str
-    cell: tuple[int, int] | None
-    pose: Pose2D | None
-    score: float = 0.0
-    ok: bool = True
-    time_s: float = 0.0
-    extra: dict = field(default_factory=dict)
-    p_2m: float | None = None
-    hypotheses: tuple[Hypothesis, ...] = ()
-    #: where the line was read (file, 1-based line), for errors found when it is scored
-    source: tuple[str, int] | None = field(default=None, compare=False, repr=False)
-
-    def to_dict(self) -> dict:
-        d: dict[str, Any] = {"id": self.id}
-        if self.cell is not None:
-            d["cell"] = [int(self.cell[0]), int(self.cell[1])]
-        if self.pose is not None:
-            d["pose"] = self.pose.to_dict()
-        d["score"] = float(self.score)
-        d["ok"] = bool(self.ok)
-        d["time_s"] = float(self.time_s)
-        if self.p_2m is not None:
-            d["p_2m"] = float(self.p_2m)
-        if self.hypotheses:
-            d["hypotheses"] = [h.to_dict() for h in self.hypotheses]
-        for k, v in self.extra.items():
-            d.setdefault(k, v)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Any, *, file=None, line=None, extra: bool = True) -> "Prediction":
-        """Parse one line; with ``extra`` False the keys beyond the format's are not kept (see
-        :func:`read_predictions`)."""
-        where = dict(file=file, line=line)
-        if not isinstance(d, Mapping):
-            raise InputError("each line must be a JSON object", **where)
-        if not isinstance(d.get("id"), str):
-            raise InputError("missing or non-string id", key="id", **where)
-        cell = d.get("cell")
-        if cell is not None:
-            cell = [_whole(v) for v in cell] if isinstance(cell, list) else cell
-            if (not isinstance(cell, list) or len(cell) != 2
-                    or not all(isinstance(v, int) and not isinstance(v, bool) for v in cell)):
-                raise InputError(f"must be [row, col] integers, got {cell!r}", key="cell", **where)
-            cell = (cell[0], cell[1])
-        pose = Pose2D.from_dict(d["pose"], key="pose", **where) if d.get("pose") is not None else None
-        ok = d.get("ok", pose is not None)
-        if not isinstance(ok, bool):
-            raise InputError(f"must be true or false, got {ok!r}", key="ok", **where)
-        score = d.get("score", 0.0)
-        time_s = d.get("time_s", 0.0)
-        for k, v in (("score", score), ("time_s", time_s)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise InputError(f"must be a finite number, got {v!r}", key=k, **where)
-        if time_s < 0:
-            raise InputError(f"must be >= 0 (seconds), got {time_s!r}", key="time_s", **where)
-        p_2m = d.get("p_2m")
-        if p_2m is not None:
-            p_2m = _probability(p_2m, key="p_2m", **where)
-        hyps = d.get("hypotheses")
-        hyps = [] if hyps is None else hyps
-        if not isinstance(hyps, list):  # {} or 0 too: not "no hypotheses"
-            raise InputError(f"must be a list, got {type(hyps).__name__}", key="hypotheses", **where)
-        hypotheses = []
-        for i, h in enumerate(hyps):
-            key = f"hypotheses[{i}]"
-            if not isinstance(h, Mapping) or "pose" not in h:
-                raise InputError("must be an object with 'pose' and 'p_2m'", key=key, **where)
-            hypotheses.append(Hypothesis(Pose2D.from_dict(h["pose"], key=f"{key}.pose", **where),
-                                         _probability(h.get("p_2m"), key=f"{key}.p_2m", **where)))
-        others = {k: v for k, v in d.items() if k not in _FORMAT_KEYS} if extra else {}
-        return cls(d["id"], cell, pose, float(score), ok, float(time_s), others, p_2m, tuple(hypotheses),
-                   (str(file), line) if file is not None else None)
-
-
-def _repair_torn_tail(path: Path) -> None:
-    """Cut a last line without its newline (a kill mid-write), or end it when it is complete.
-    Reads only the tail: the file is not loaded whole."""
-    with open(path, "r+b") as f:
-        size = f.seek(0, os.SEEK_END)
-        if size == 0:
-            return
-        f.seek(size - 1)
-        if f.read(1) == b"\n":
-            return
-        cut, pos = 0, size
-        while pos > 0 and size - pos <= MAX_LINE_BYTES:
-            step = min(1 << 16, pos)
-            pos -= step
-            f.seek(pos)
-            k = f.read(step).rfind(b"\n")
-            if k >= 0:
-                cut = pos + k + 1
-                break
-        if size - cut > MAX_LINE_BYTES:  # no line of ours is this long: not cut, said
-            raise InputError(f"last line longer than {MAX_LINE_BYTES} bytes: not a predictions file?", file=path)
-        f.seek(cut)
-        try:
-            json.loads(f.read())
-            f.seek(size)
-            f.write(b"\n")  # a complete line that only lacks its newline
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            f.truncate(cut)
-
-
-def read_predictions(path: str | Path, *, repair_torn_tail: bool = False,
-                     extra: bool = True) -> dict[str, Prediction]:
-    """Read predictions.jsonl into {id: Prediction}; an id on two lines is an error naming both.
-
-    A run killed mid-write can leave a last line without its newline. With
-    ``repair_torn_tail`` such a line is cut off (it is re-done on resume); anywhere else a
-    malformed line is an error naming the line. With ``extra`` False each line keeps only the
-    format's keys, all that scoring reads: bevclassic's own lines also carry ``cell_scores`` and stage
-    timings, about 7 KB a line in memory against 1 KB without (0.7 GB for a run of 100,000 samples).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("file not found", file=path)
-    if repair_torn_tail:
-        _repair_torn_tail(path)
-    out: dict[str, Prediction] = {}
-    lines: dict[str, int] = {}
-    for line, obj in read_jsonl(path):
-        p = Prediction.from_dict(obj, file=path, line=line, extra=extra)
-        if p.id in lines:
-            raise InputError(f"duplicate id {p.id!r}: also on line {lines[p.id]} (two runs wrote into one "
-                             f"folder?)", file=path, line=line, key="id")
-        lines[p.id] = line
-        out[p.id] = p
-    return out
-
-
-#: key of a prediction line holding :meth:`Dataset.digest` of its sample (toolkit extension)
-DIGEST_KEY = "sample_digest"
-
-
-class PredictionWriter:
-    """Append predictions one line at a time, flushed and synced, so a killed run loses
-    at most the line being written (which :func:`read_predictions` repairs). ``digests``
-    ({id: :meth:`Dataset.digest`}) are written into each line under :data:`DIGEST_KEY`. ``done`` holds the
-    lines already in the file and those written since, without their keys beyond the format's (a resumed run
-    of many samples held each line's ``cell_scores`` and timings a second time)."""
-
-    def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None,
-                 guard: Callable[[], None] | None = None):
-        self.path = Path(path)
-        self.digests = digests or {}
-        self.guard = guard  # called before each line: raises when this writer may no longer write (a lost lock)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.done: dict[str, Prediction] = (read_predictions(self.path, repair_torn_tail=True, extra=False)
-                                            if self.path.exists() else {})
-        self._f = open(self.path, "a", encoding="utf-8")
-
-    def write(self, pred: Prediction) -> None:
-        if self.guard is not None:
-            self.guard()
-        if pred.id in self.digests:
-            pred = replace(pred, extra={**pred.extra, DIGEST_KEY: self.digests[pred.id]})
-        try:
-            self._f.write(json.dumps(pred.to_dict(), separators=(",", ":")) + "\n")
-            self._f.flush()
-            os.fsync(self._f.fileno())
-        except OSError as e:
-            raise self._named(e) from None
-        self.done[pred.id] = replace(pred, extra={})
-
-    def _named(self, e: OSError) -> OSError:
-        """``e`` naming this file (a full disk said only "No space left on device")."""
-        return named_os_error(e, self.path, " (the finished lines are kept; a re-run resumes)")
-
-    def close(self) -> None:
-        if not self._f.closed:
-            try:
-                self._f.close()
-            except OSError as e:  # the rest of a line that did not fit: repaired as a torn tail on resume
-                raise self._named(e) from None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

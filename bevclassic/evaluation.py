@@ -58,9 +58,9 @@ from typing import Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from ._io import (FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, json_loads,
-                  listing)
-from .dataset import (DIGEST_KEY, Dataset, Prediction, PredictionWriter, Sample, read_jsonl, read_predictions,
-                      unread_classes_problem)
+                  listing, read_jsonl)
+from .dataset import Dataset, Sample, unread_classes_problem
+from .predictions import DIGEST_KEY, Prediction, PredictionWriter, read_predictions
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
 
 __all__ = ["EvalRun", "evaluate", "to_prediction", "run_summary", "order_by_window", "is_error",

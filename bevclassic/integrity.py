@@ -44,7 +44,7 @@ the evidence sees (the place search's shortlist), so there the table is over-con
 :class:`AreaCorrection` (``<family>_area.json``, written by ``eval/fit_p2m_area.py`` on
 whole-map tuning queries) lowers p_2m by the searched area, and changes nothing in a window.
 
-Runners-up become :class:`~bevclassic.dataset.Hypothesis` entries, each scored by
+Runners-up become :class:`~bevclassic.predictions.Hypothesis` entries, each scored by
 the same model on its own evidence (the answer is then its rival); the poses are
 mutually exclusive, so a tie caps the answer at 1 / (1 + ties) and the hypotheses
 share what the answer leaves (:func:`_coherent`).
@@ -746,7 +746,7 @@ def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float, f
     more probable than the answer; and the hypotheses share what the answer leaves, so the
     set sums to at most 1 + SUM_TOLERANCE.
     """
-    from .dataset import Hypothesis
+    from .predictions import Hypothesis
 
     kept: list[tuple[Pose2D, float, float]] = []
     for pose, p, gap in sorted(hyps, key=lambda h: -h[1]):

@@ -43,7 +43,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .dataset import Dataset, Prediction, Sample, read_predictions
+from .dataset import Dataset, Sample
+from .predictions import Prediction, read_predictions
 from .errors import InputError
 from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid

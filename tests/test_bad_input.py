@@ -730,9 +730,10 @@ def test_eval_compare_names_the_metrics_file_and_key_it_cannot_read(tmp_path, ca
 def test_a_line_without_end_is_refused_at_the_line_limit_not_read_whole(tmp_path, monkeypatch):
     """A samples.jsonl that is really a binary file (no newline in gigabytes) was read into
     memory whole before its first line failed; lines are now read up to a cap."""
+    import bevclassic._io
     import bevclassic.dataset as D
 
-    monkeypatch.setattr(D, "MAX_LINE_BYTES", 1000)
+    monkeypatch.setattr(bevclassic._io, "MAX_LINE_BYTES", 1000)  # the one limit of the JSON-lines reader
     p = tmp_path / "samples.jsonl"
     p.write_bytes(b'{"id": "a"}\n' + b"x" * 5000)
     seen = []
@@ -749,9 +750,9 @@ def test_torn_tail_repair_reads_the_tail_only_and_keeps_every_finished_line(tmp_
     assert list(read_predictions(p, repair_torn_tail=True)) == ["a"] and p.read_text() == done
     p.write_text(done + '{"id": "b", "ok": false}')  # complete, only its newline missing
     assert list(read_predictions(p, repair_torn_tail=True)) == ["a", "b"] and p.read_text().endswith("}\n")
-    import bevclassic.dataset as D
+    import bevclassic._io
 
-    monkeypatch.setattr(D, "MAX_LINE_BYTES", 1000)
+    monkeypatch.setattr(bevclassic._io, "MAX_LINE_BYTES", 1000)
     p.write_bytes(done.encode() + b"x" * 5000)  # not ours: refused, not cut
     with pytest.raises(InputError, match="last line longer than 1000 bytes"):
         read_predictions(p, repair_torn_tail=True)

@@ -226,3 +226,14 @@ def test_the_camera_rig_checks_a_camera_record_as_the_dataset_reader_does(tmp_pa
     with pytest.raises(DatasetError) as rig:
         cameras_from_sensors({"cameras": [cam]}, tmp_path, file_for_errors=where["file"], line=3, load_images=False)
     assert str(rig.value) == str(reader.value) and rig.value.key == key and fragment in rig.value.reason
+
+
+# --- modules of one idea: the import paths users have keep working -------------------------------------
+def test_the_predictions_format_has_its_module_and_keeps_its_old_import_path():
+    import bevclassic.dataset as D
+    import bevclassic.predictions as P
+    from bevclassic import _io
+
+    for name in P.__all__:
+        assert getattr(D, name) is getattr(P, name), name
+    assert D.read_jsonl is _io.read_jsonl and set(P.__all__) <= set(D.__all__)
