@@ -198,8 +198,9 @@ DIGEST_KEY = "sample_digest"
 class PredictionWriter:
     """Append predictions one line at a time, flushed and synced, so a killed run loses at most the line being
     written (which :func:`read_predictions` repairs). ``digests`` ({id: :meth:`~bevclassic.dataset.Dataset.digest`})
-    are written into each line under :data:`DIGEST_KEY`. ``done`` holds the lines already in the file and those written since, without their keys beyond the format's (a resumed run
-    of many samples held each line's ``cell_scores`` and timings a second time)."""
+    are written into each line under :data:`DIGEST_KEY`. ``done`` holds the lines already in the file and those
+    written since, without their keys beyond the format's (a resumed run of many samples held each line's
+    ``cell_scores`` and timings a second time)."""
 
     def __init__(self, path: str | Path, *, digests: Mapping[str, str] | None = None,
                  guard: Callable[[], None] | None = None):

@@ -362,8 +362,8 @@ def test_preflight_reads_headers_not_pixels(tmp_path, monkeypatch):
     lines = _lines(root)
     _write_lines(root, lines + [dict(lines[1], id=f"x{i}") for i in range(20)])
     decoded = []
-    real = D.read_bitmask_png
-    monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
+    real = D.reader.read_bitmask_png  # the reader's decoder
+    monkeypatch.setattr(D.reader, "read_bitmask_png", lambda p, *a, **k: decoded.append(p) or real(p, *a, **k))
     D.Dataset(root).preflight(query_resolutions_m=(4.0,))
     assert len(decoded) == 2, decoded
 
@@ -859,8 +859,8 @@ def test_only_the_history_frames_used_are_decoded(tmp_path, monkeypatch):
     _write_lines(root, lines)
     ds = D.Dataset(root)
     decoded = []
-    real = D.read_bitmask_png
-    monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
+    real = D.reader.read_bitmask_png  # the reader's decoder
+    monkeypatch.setattr(D.reader, "read_bitmask_png", lambda p, *a, **k: decoded.append(p) or real(p, *a, **k))
     _, history = load_inputs(ds, ds["s0"], frames=4)
     assert [rel.x for _, rel in history] == [-3.0, -2.0, -1.0]  # the last three, oldest first
     assert len(decoded) == 1 + 3, len(decoded)

@@ -237,3 +237,15 @@ def test_the_predictions_format_has_its_module_and_keeps_its_old_import_path():
     for name in P.__all__:
         assert getattr(D, name) is getattr(P, name), name
     assert D.read_jsonl is _io.read_jsonl and set(P.__all__) <= set(D.__all__)
+
+
+def test_the_dataset_package_keeps_every_name_of_the_old_module():
+    import bevclassic.dataset as D
+
+    # what README, the CLI, eval scripts and plugins import from bevclassic.dataset (cli/index imports _bounds, _num)
+    for name in [*D.__all__, "_bounds", "_num", "load_json", "WRITE_LOCK", "MAX_LINE_BYTES", "PARTIAL_SAMPLES",
+                 "inner_file_name", "check_camera_records", "unread_classes_problem"]:
+        assert hasattr(D, name), name
+    assert {D.Sample.__module__, D.Dataset.__module__, D.validate_dataset.__module__, D.DatasetWriter.__module__} == {
+        "bevclassic.dataset.model", "bevclassic.dataset.reader", "bevclassic.dataset.validate",
+        "bevclassic.dataset.writer"}

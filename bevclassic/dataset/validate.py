@@ -1,0 +1,179 @@
+"""Check a dataset against format v1 (``bevclassic validate``): every error collected, not stopped at, and
+warnings for what the format allows but is likely a mistake."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from ..errors import DatasetError, InputError
+from ..geometry import MapFrame, Pose2D
+from ..raster import BEVRaster
+from .model import Sample, _sensor_files
+from .reader import Dataset, unread_classes_problem
+
+__all__ = ["validate_dataset", "SWEEP_REACH_M"]
+
+
+def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool = False,
+                     query_resolutions_m: Sequence[float] = ()) -> tuple[Dataset | None, list[str], dict]:
+    """Check a dataset against format v1.
+
+    Returns ``(dataset or None, errors, summary)``. With ``deep`` every referenced file
+    is opened and every raster's shape checked (each query's size also against
+    ``query_resolutions_m``, the retriever's resolutions, see
+    :func:`bevclassic.registry.query_resolutions`); errors are collected, not stopped at.
+    ``summary["warnings"]`` lists what the format allows but is likely a mistake (a true
+    pose outside the sample's search window), each naming file, line and key.
+    An error of a map is reported once, with the number of samples that use the map (so is a grid the map's
+    bounds cannot be cut into, with the number of samples that search the whole map).
+    """
+    errors: list[str] = []
+    warnings: list[str] = []
+    try:
+        ds = Dataset(root, allow_outside=allow_outside)
+    except (DatasetError, InputError) as e:
+        return None, [str(e)], {}
+    samples_path = ds.root / "samples.jsonl"
+    if not ds.samples:
+        errors.append(str(DatasetError("no samples: the file holds no sample line", file=samples_path)))
+    unread = unread_classes_problem(ds.classes)
+    if unread:
+        warnings.append(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
+    maps: dict[str, MapFrame] = {}
+    bad_maps: dict[str, list] = {}  # map -> [error, samples using it]
+    bad_bounds: dict[str, list] = {}  # map -> [its bounds' grid error, samples without a window on it]
+    present = {k: 0 for k in ("window", "pose", "query", "history", "context", "sensors", "query_valid")}
+    for s in ds.samples:
+        for k in present:
+            if getattr(s, k):
+                present[k] += 1
+        if s.map in bad_maps:
+            bad_maps[s.map][1] += 1
+            continue
+        try:
+            if s.map not in maps:
+                try:
+                    maps[s.map] = ds.check_map(s.map, sample=s, decode=deep)
+                except (DatasetError, InputError) as e:
+                    bad_maps[s.map] = [e, 1]
+                    continue
+            try:
+                grid = ds.grid(s)  # the window inside the map, and cut into cells the header allows
+            except DatasetError as e:
+                if s.window is not None:
+                    raise
+                # a map's own bounds that the header cannot cut fail every sample without a window alike:
+                # one error for the map (20,000 samples gave 20,000 copies of it)
+                bad_bounds.setdefault(s.map, [e, 0])[1] += 1
+                grid = None
+            if grid is not None and s.pose is not None and not grid.contains((s.pose.x, s.pose.y)):
+                # the format does not forbid it (only a window outside its map is an error), so a
+                # warning: the localizer searches the window only, the sample can only score a miss
+                what = "window" if s.window is not None else "map's bounds (the sample has no window)"
+                warnings.append(str(DatasetError(
+                    f"the true position ({s.pose.x:g}, {s.pose.y:g}) lies outside the sample's {what} "
+                    f"{list(grid.window)}: the localizer searches only there, so this sample scores a miss",
+                    file=samples_path, line=s.line, key="pose")))
+            for j, rec in enumerate((s.sensors or {}).get("lidar_history") or []):
+                far = _sweep_out_of_reach(rec)
+                if far:
+                    warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
+                                                     key=f"sensors.lidar_history[{j}].rel_pose")))
+            for key, yaw in _yaws(s):
+                if abs(yaw) > 2 * math.pi + 1e-9:  # legal, but a heading in degrees (90) reads as 14 turns + 1.7 rad
+                    warnings.append(str(DatasetError(
+                        f"yaw {yaw:g} is more than 2 pi: degrees? (yaw is in radians, counter-clockwise from +x)",
+                        file=samples_path, line=s.line, key=key)))
+            if deep and s.query is not None:
+                ds.check_query_shape(s, query_resolutions_m)
+                q = ds.load_query(s)
+                if s.history:
+                    for j, hq, rel in ds.iter_history(s):  # a frame of another shape: iter_history's error
+                        if not hq.valid.any():  # a drop-out: nothing to place, whatever its rel_pose
+                            warnings.append(str(DatasetError(
+                                "observed nothing (its validity mask is all 0): fused, it adds nothing, and "
+                                "it is not counted among the frames used", file=samples_path, line=s.line,
+                                key=f"history[{j}].query_valid")))
+                            continue
+                        far = _history_out_of_reach(q, hq, rel)
+                        if far:
+                            warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
+                                                             key=f"history[{j}].rel_pose")))
+            if deep and s.sensors:
+                for key, rel in _sensor_files(s.sensors):
+                    if not ds.resolve(rel, key=key, line=s.line).is_file():
+                        raise DatasetError(f"sensor file not found: {ds.root / rel}", file=samples_path,
+                                           line=s.line, key=key)
+                if s.sensors.get("cameras"):  # from the image headers: K against the size, an EXIF turn
+                    from ..camera.rig import cameras_from_sensors, mounting_problem
+
+                    cams = cameras_from_sensors(s.sensors, ds.root, file_for_errors=samples_path, line=s.line,
+                                                load_images=False)
+                    for j, (cam, _) in enumerate(cams):
+                        odd = mounting_problem(cam.T_ego_cam)
+                        if odd:
+                            warnings.append(str(DatasetError(f"camera {cam.name}: {odd}", file=samples_path,
+                                                             line=s.line, key=f"sensors.cameras[{j}].T_ego_cam")))
+        except (DatasetError, InputError) as e:
+            errors.append(str(e))
+    for m, (e, n) in bad_maps.items():
+        errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
+    for m, (e, n) in bad_bounds.items():
+        have, search = ("s have", "search") if n != 1 else (" has", "searches")
+        errors.append(f"{e} (map {m!r}: {n} sample{have} no window and {search} it whole)")
+    summary = {"root": str(ds.root), "samples": len(ds), "maps": len(maps) + len(bad_maps),
+               "classes": list(ds.classes),
+               # a header with cell_m cuts each window into cells of that edge: no grid_cells then
+               "grid_cells": ds.header.grid_cells if ds.header.cell_m is None else None,
+               "cell_m": ds.header.cell_m, "optional_fields": present,
+               "contexts": {"night": sum(s.night for s in ds), "rain": sum(s.rain for s in ds)},
+               "warnings": warnings}
+    return ds, errors, summary
+
+
+def _history_out_of_reach(query: BEVRaster, earlier: BEVRaster, rel_pose: Pose2D) -> str | None:
+    """Why a history frame cannot overlap the current query (None when it can), by the localizer's own
+    rule (:func:`~bevclassic.segmentation.query.reaches_canvas`: it fuses and counts only such frames). A
+    rel_pose written as the earlier frame's world pose (hundreds of metres) puts the frame off the query."""
+    from ..segmentation.query import reaches_canvas
+
+    if reaches_canvas(query, earlier, rel_pose):
+        return None
+    d = math.hypot(rel_pose.x, rel_pose.y)
+    return (f"puts this earlier frame {d:.4g} m from the current one, where nothing it observed reaches the "
+            f"current query's canvas: it adds nothing and is not counted among the frames used. rel_pose is the "
+            f"earlier ego pose in the current ego frame (odometry, a few metres a frame), not a world pose")
+
+
+#: farther than this from the current ego frame, an earlier sweep's points fall off a lidar BEV of the usual size
+#: (100 m across by default; a spinning lidar's returns reach about 100 m): its rel_pose is rather a world pose
+SWEEP_REACH_M = 250.0
+
+
+def _sweep_out_of_reach(rec) -> str | None:
+    """Why a ``sensors.lidar_history`` entry's rel_pose puts its sweep off any lidar BEV (None when it does not,
+    or when it has no usable rel_pose: the reader names that)."""
+    rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
+    if not isinstance(rel, Mapping):
+        return None
+    x, y = rel.get("x"), rel.get("y")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (x, y)):
+        return None
+    d = math.hypot(x, y)
+    if d <= SWEEP_REACH_M:
+        return None
+    return (f"puts this earlier sweep {d:.4g} m from the current ego frame (over {SWEEP_REACH_M:g} m; odometry "
+            f"between sweeps is metres): accumulated, its points fall off a lidar BEV of the usual size. rel_pose is "
+            f"the earlier ego pose in the current ego frame, not a world pose")
+
+
+def _yaws(s: Sample) -> list[tuple[str, float]]:
+    """(key, yaw) of every heading a sample gives: its pose, its history's and its lidar history's rel_pose."""
+    out = [("pose.yaw", s.pose.yaw)] if s.pose is not None else []
+    out += [(f"history[{j}].rel_pose.yaw", h.rel_pose.yaw) for j, h in enumerate(s.history)]
+    for j, rec in enumerate((s.sensors or {}).get("lidar_history") or []):
+        rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
+        if isinstance(rel, Mapping) and isinstance(rel.get("yaw"), (int, float)) and not isinstance(rel["yaw"], bool):
+            out.append((f"sensors.lidar_history[{j}].rel_pose.yaw", float(rel["yaw"])))
+    return out
