@@ -200,7 +200,7 @@ def cross_fitted_isotonic(p_oof: np.ndarray, y: np.ndarray) -> np.ndarray:
     p_iso = np.zeros(len(y))
     for f in range(FOLDS):
         tr, te = folds != f, folds == f
-        ix, iy = integrity._isotonic(p_oof[tr], y[tr])
+        ix, iy = integrity.isotonic_fit(p_oof[tr], y[tr])
         p_iso[te] = np.interp(p_oof[te], ix, iy)
     return p_iso
 

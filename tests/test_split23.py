@@ -249,3 +249,26 @@ def test_the_dataset_package_keeps_every_name_of_the_old_module():
     assert {D.Sample.__module__, D.Dataset.__module__, D.validate_dataset.__module__, D.DatasetWriter.__module__} == {
         "bevclassic.dataset.model", "bevclassic.dataset.reader", "bevclassic.dataset.validate",
         "bevclassic.dataset.writer"}
+
+
+def test_the_p2m_fitting_scripts_call_the_public_fitting_code_of_the_integrity_package():
+    import re
+
+    import numpy as np
+
+    from bevclassic import integrity
+
+    eval_dir = Path(__file__).resolve().parents[1] / "eval"
+    for name in ("fit_p2m.py", "fit_p2m_area.py"):
+        private = re.findall(r"integrity\._\w+", (eval_dir / name).read_text())
+        assert not private, (name, private)  # fit_p2m called integrity._isotonic
+    fit = load_eval("fit_p2m")
+    rng = np.random.default_rng(0)
+    p = rng.random(60)
+    y = (rng.random(60) < p).astype(float)
+    got = fit.cross_fitted_isotonic(p, y)
+    assert got.shape == (60,) and np.all((0 < got) & (got < 1))
+    x, v = integrity.isotonic_fit(p, y)
+    assert np.all(np.diff(v) >= 0) and integrity.model.isotonic_fit is integrity.isotonic_fit
+    assert {integrity.evidence.__module__, integrity.P2MModel.__module__, integrity.load_model.__module__} == {
+        "bevclassic.integrity.features", "bevclassic.integrity.model", "bevclassic.integrity.tables"}

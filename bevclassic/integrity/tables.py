@@ -1,0 +1,137 @@
+"""The fitted p_2m tables: which one a localizer configuration uses (by segmenter family), loading them
+(cached per file version), and the area correction of a whole-map search."""
+from __future__ import annotations
+
+import functools
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+from ..config import load_config_json
+from ..errors import ConfigError
+from .model import P2MModel
+
+__all__ = ["CALIBRATION_DIR", "WINDOW_KM2", "family_of", "uncalibrated_reason", "estimates_p_2m", "table_paths",
+           "load_model", "search_scale", "AreaCorrection", "load_area_correction"]
+
+CALIBRATION_DIR = Path(__file__).resolve().parents[1] / "calibration"
+
+#: area (km2) of the search the tables are fitted on: the paper's 500 m window
+WINDOW_KM2 = 0.25
+
+# -- tables and the localizer's hook -------------------------------------------------------------
+def family_of(config) -> str:
+    """Which fitted table a localizer configuration uses: ``lidar`` for the lidar and fusion
+    segmenters, ``fast`` for everything else (query rasters)."""
+    return "lidar" if config.segmenter.name in ("lidar", "fusion") else "fast"
+
+
+def uncalibrated_reason(config) -> str | None:
+    """Why the p_2m a localizer configuration writes is not calibrated, or None when it is (as far
+    as the table can tell): the committed tables are fitted on the correlation aligner's evidence,
+    so another aligner's p_2m comes from its coarse and query features alone (:data:`MISSING`)."""
+    # ecc refines a correlation seed and carries its evidence (the seed's level states)
+    if config.calibration != "auto" or config.aligner.name in ("correlation", "ecc"):
+        return None
+    return (f"the {family_of(config)} p_2m table was fitted on the correlation aligner's evidence; aligner "
+            f"'{config.aligner.name}' lacks its fine-stage features, so this p_2m is not calibrated and the "
+            f"integrity metrics describe an uncalibrated score")
+
+
+def _stamp(path) -> tuple[int, int] | None:
+    """(mtime, size) of a table file, part of the tables' cache key: a table refitted under its name
+    in this process (a notebook re-running eval/fit_p2m.py, then evaluate) was served from the cache."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _load(path: str, stamp: tuple[int, int] | None = None) -> P2MModel:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"p_2m table not found: {p} (fit it with eval/fit_p2m.py, or set "
+                          "calibration=none)")
+    return P2MModel.from_dict(load_config_json(p), where=str(p))
+
+
+def estimates_p_2m(config) -> bool:
+    """Whether a localizer configuration (a ``LocalizerConfig`` or its mapping, as config.json holds
+    it) estimates p_2m: every ``calibration`` but ``none``, under which p_2m is not written."""
+    name = config.get("calibration", "auto") if isinstance(config, Mapping) else config.calibration
+    return name != "none"
+
+
+def table_paths(config) -> tuple[Path | None, Path | None]:
+    """(the p_2m table, the area correction) files a localizer configuration uses: the family's
+    committed pair for ``auto``, the named table alone (used as it is) for a path, none for ``none``."""
+    if not estimates_p_2m(config):
+        return None, None
+    name = config.calibration
+    if name == "auto":
+        fam = family_of(config)
+        return CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"
+    return Path(name), None
+
+
+def load_model(config) -> P2MModel | None:
+    """The table ``config.calibration`` names (None for ``none``); loaded once per path and file
+    version (its modification time and size)."""
+    path, _ = table_paths(config)
+    return None if path is None else _load(str(path), _stamp(path))
+
+
+def search_scale(window) -> float:
+    """``log10`` of the searched raster's area over twice :data:`WINDOW_KM2`, 0 below it: a
+    window with a margin, or a somewhat larger one, keeps the table as it was fitted."""
+    x0, y0, x1, y1 = window.frame.bounds
+    return math.log10(max((x1 - x0) * (y1 - y0) / 1e6 / (2.0 * WINDOW_KM2), 1.0))
+
+
+@dataclass(frozen=True)
+class AreaCorrection:
+    """``p -> min(p, sigmoid(logit(p) (1 + slope L) + shift L))`` with ``L`` the
+    :func:`search_scale`: identity in a window, and it only ever lowers p_2m."""
+
+    slope: float
+    shift: float
+    meta: dict = field(default_factory=dict)
+
+    def __call__(self, p: float, scale: float) -> float:
+        if scale <= 0.0 or p <= 0.0:
+            return p
+        q = min(max(p, 1e-6), 1.0 - 1e-6)
+        z = math.log(q / (1.0 - q)) * max(1.0 + self.slope * scale, 0.0) + self.shift * scale
+        return min(p, 1.0 / (1.0 + math.exp(-z)))
+
+    def to_dict(self) -> dict:
+        return {"slope": self.slope, "shift": self.shift, "meta": self.meta}
+
+    @classmethod
+    def from_dict(cls, d: Mapping, *, where: str = "table") -> "AreaCorrection":
+        try:
+            slope, shift = float(d["slope"]), float(d["shift"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: area correction needs numbers 'slope' and 'shift' ({e})") from None
+        if not (math.isfinite(slope) and math.isfinite(shift)):
+            raise ConfigError(f"{where}: area correction 'slope' / 'shift' must be finite")
+        return cls(slope, shift, dict(d.get("meta", {})))
+
+
+@functools.lru_cache(maxsize=8)
+def _load_area(path: str, stamp: tuple[int, int] | None = None) -> AreaCorrection | None:
+    p = Path(path)
+    if not p.is_file():
+        return None  # a family without whole-map tuning rows: no correction
+    return AreaCorrection.from_dict(load_config_json(p), where=str(p))
+
+
+def load_area_correction(config) -> AreaCorrection | None:
+    """The family's area correction, beside its table (None for ``calibration=none`` or a
+    table given by path, which is used as it is)."""
+    _, path = table_paths(config)
+    return None if path is None else _load_area(str(path), _stamp(path))
