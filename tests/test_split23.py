@@ -272,3 +272,12 @@ def test_the_p2m_fitting_scripts_call_the_public_fitting_code_of_the_integrity_p
     assert np.all(np.diff(v) >= 0) and integrity.model.isotonic_fit is integrity.isotonic_fit
     assert {integrity.evidence.__module__, integrity.P2MModel.__module__, integrity.load_model.__module__} == {
         "bevclassic.integrity.features", "bevclassic.integrity.model", "bevclassic.integrity.tables"}
+
+
+def test_the_pyramid_indexes_have_their_module_and_keep_their_old_import_path():
+    from bevclassic.retrieval import pyramid, pyramid_index
+
+    for name in ("PyramidIndex", "PyramidMapIndex", "LocalCanvas"):
+        assert getattr(pyramid, name) is getattr(pyramid_index, name) and getattr(pyramid, name).__module__ == \
+            "bevclassic.retrieval.pyramid_index"
+    assert pyramid.PyramidRetriever.map_index_class is pyramid_index.PyramidMapIndex

@@ -62,7 +62,6 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from ..config import check_options, option
 from ..errors import InputError
-from ..geometry import MapFrame, grid_steps
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -71,153 +70,12 @@ from . import _common as C
 from . import _features as F
 from . import places as P
 from .place_search import PlaceSearch
-from ..ncc import combine, fast_shape, masked_ncc_local, masked_ncc_shifted, rspectrum
+from .pyramid_index import LocalCanvas, PyramidIndex, PyramidMapIndex, inside_fraction, window_slice
+from ..ncc import combine, masked_ncc_local, masked_ncc_shifted
 from ._matched import _matched_templates, local_normalize, matched_filter, matched_filter_quarter
 from .correlation import MAX_EDGE_SIGMA_M, MAX_ROTATIONS, MAX_SEARCH_M, build_candidates, default_channels
 
 __all__ = ["PyramidRetriever", "PyramidIndex", "PyramidMapIndex"]
-
-
-@dataclass(frozen=True, eq=False)
-class LocalCanvas:
-    """Map channels for local masked-NCC searches at one resolution (part of the index).
-
-    Attributes
-    ----------
-    channels : (K, H, W) float32 map channels (zero where the map is unknown)
-    valid : (H, W) float32, where the map is known
-    frame : MapFrame of the canvas
-    pad : int, border in pixels: half a template plus ``extra``
-    extra : int, search margin in pixels beyond half a template
-    """
-
-    channels: np.ndarray
-    valid: np.ndarray
-    frame: MapFrame
-    pad: int
-    extra: int
-
-    def positions(self, grid: SearchGrid) -> C.Positions:
-        return C.Positions.of_canvas(grid, self.frame, self.pad)
-
-    def meta(self) -> dict:
-        return {"bounds": list(self.frame.bounds), "res": self.frame.resolution, "pad": self.pad,
-                "extra": self.extra}
-
-    @classmethod
-    def from_meta(cls, meta: dict, channels: np.ndarray, valid: np.ndarray) -> "LocalCanvas":
-        return cls(channels, valid, MapFrame(tuple(meta["bounds"]), meta["res"]), int(meta["pad"]),
-                   int(meta["extra"]))
-
-
-@dataclass(frozen=True, eq=False)
-class PyramidIndex:
-    """What :class:`PyramidRetriever` precomputes per map window (picklable).
-
-    Attributes
-    ----------
-    grid : SearchGrid
-    channels : tuple of str
-    coarse : (K, Hc, Wc) float32 whitened map channels on the coarse canvas
-    coarse_frame : MapFrame, coarse_pad : int
-    fine : LocalCanvas at the fine resolution (refines the coarse peaks)
-    final : LocalCanvas at the final resolution (re-ranks the best few places)
-    coarse_spec_quarter : tuple of 4 complex64 spectra of ``rot90(coarse, -k)``, k = 0..3
-        (the coarse stage turns the map instead of computing 3/4 of the template spectra);
-        empty when ``places`` replaces the exhaustive coarse search
-    places : PlaceIndex or None
-        Ring descriptors of the window's places (:mod:`~bevclassic.retrieval.places`): the
-        coarse stage then correlates only around the best places instead of everywhere
-    """
-
-    grid: SearchGrid
-    channels: tuple[str, ...]
-    coarse: np.ndarray
-    coarse_frame: MapFrame
-    coarse_pad: int
-    fine: LocalCanvas
-    final: LocalCanvas
-    coarse_spec_quarter: tuple[np.ndarray, ...] = field(repr=False)
-    places: P.PlaceIndex | None = field(default=None, repr=False)
-
-    method = "pyramid"
-
-    @property
-    def coarse_spec(self) -> np.ndarray:
-        """Spectrum of ``coarse`` itself."""
-        return self.coarse_spec_quarter[0]
-
-    @classmethod
-    def build(cls, grid, channels, coarse, coarse_frame, coarse_pad, fine: LocalCanvas,
-              final: LocalCanvas, places: P.PlaceIndex | None = None) -> "PyramidIndex":
-        quarter = ()
-        if places is None:
-            turned = [np.ascontiguousarray(np.rot90(coarse, -k, axes=(1, 2))) for k in range(4)]
-            # zero-padded to an FFT-friendly size (a 500 m window at 4 m/px is 151 px, a prime)
-            quarter = tuple(rspectrum(t, fast_shape(t.shape[1:])) for t in turned)
-        return cls(grid, tuple(channels), coarse, coarse_frame, coarse_pad, fine, final, quarter, places)
-
-    def coarse_fft_shapes(self) -> list[tuple[int, int]]:
-        """FFT size of each of ``coarse_spec_quarter``."""
-        h, w = self.coarse.shape[1:]
-        return [fast_shape((h, w) if k % 2 == 0 else (w, h)) for k in range(4)]
-
-    def positions(self, level: str) -> C.Positions:
-        if level == "coarse":
-            return C.Positions.of_canvas(self.grid, self.coarse_frame, self.coarse_pad)
-        return getattr(self, level).positions(self.grid)
-
-
-@dataclass(frozen=True, eq=False)
-class PyramidMapIndex:
-    """The pyramid's channels of a whole map, computed once; every window is a view of it.
-
-    Each level's canvas covers the map bounds plus a border, on a lattice anchored at the
-    map's north-west corner. :meth:`PyramidRetriever.view` slices a window out of it (no
-    copy): the window's positions start at the first lattice point inside its north-west
-    corner (at most one level pixel in), and the map beyond the window's edge is the map
-    itself, not unknown. Only the coarse level's spectra are computed per window.
-
-    Attributes
-    ----------
-    channels : tuple of str
-    map_bounds : (x_min, y_min, x_max, y_max) of the map raster
-    coarse : LocalCanvas of the whitened coarse channels (``extra`` unused, 0)
-    fine, final : LocalCanvas of the fine and final channels
-    places : PlaceIndex, ring descriptors of the map's places (city-scale candidates)
-    """
-
-    channels: tuple[str, ...]
-    map_bounds: tuple[float, float, float, float]
-    coarse: LocalCanvas
-    fine: LocalCanvas
-    final: LocalCanvas
-    places: P.PlaceIndex
-
-    method = "pyramid"
-    LEVELS = ("coarse", "fine", "final")
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        out = {}
-        for name in self.LEVELS:
-            c = getattr(self, name)
-            out[name], out[name + "_valid"] = c.channels, c.valid
-        return {**out, **self.places.arrays()}
-
-    def meta(self) -> dict:
-        return {"method": self.method, "channels": list(self.channels), "map_bounds": list(self.map_bounds),
-                **{name: getattr(self, name).meta() for name in self.LEVELS}}
-
-    @classmethod
-    def from_arrays(cls, meta: dict, arrays: dict[str, np.ndarray]) -> "PyramidMapIndex":
-        levels = {name: LocalCanvas.from_meta(meta[name], arrays[name], arrays[name + "_valid"])
-                  for name in cls.LEVELS}
-        return cls(tuple(meta["channels"]), tuple(meta["map_bounds"]), **levels,
-                   places=P.PlaceIndex.from_arrays(arrays))
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in self.arrays().values())
 
 
 def _half_sweep(span_deg: float, step_deg: float) -> float:
@@ -226,6 +84,11 @@ def _half_sweep(span_deg: float, step_deg: float) -> float:
     allocated."""
     half = span_deg / step_deg
     return float(round(half)) if half < 1e15 else math.inf
+
+
+def _search_px(search_m: float, resolution: float) -> int:
+    """A level's search margin in pixels (``LocalCanvas.extra``): the search reach, rounded up, plus one."""
+    return int(math.ceil(search_m / resolution)) + 1
 
 
 #: most headings one local search sweeps per pair (``2 span / step + 1``; the presets sweep 5): each
@@ -464,7 +327,7 @@ class PyramidRetriever:
                                         ("final", cfg.final_resolution, cfg.final_search_m,
                                          cfg.final_edge_sigma_m)):
             size = F.template_size(res, cfg.radius_m)
-            extra = int(math.ceil(reach / res)) + 1
+            extra = _search_px(reach, res)
             c = F.map_canvas(map_raster, bounds, self.specs, resolution=res, pad=size // 2 + extra + 1,
                              edge_sigma_m=sigma)
             levels[name] = LocalCanvas(c.channels, c.valid, c.frame, c.pad, extra)
@@ -480,15 +343,15 @@ class PyramidRetriever:
             raise InputError(f"window {list(grid.window)} is not inside the indexed map {list(map_index.map_bounds)}",
                              key="window")
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
-        coarse, _ = _window_slice(map_index.coarse, grid, sc // 2, 0)
+        coarse, _ = window_slice(map_index.coarse, grid, sc // 2, 0)
         # the coarse level scores placements of the whole query disc: beyond the window the
         # map is unknown to it, as in :meth:`prepare` (with the map beyond the edge known, cells
         # on the window's rim out-score the true cell: eval/results/speed_merged.md)
-        coarse_channels = coarse.channels * (_inside_fraction(coarse.frame, grid.window) >= 0.5)
-        fine, _ = _window_slice(map_index.fine, grid, F.template_size(cfg.fine_resolution, cfg.radius_m) // 2,
-                                int(math.ceil(self._fine_reach_m() / cfg.fine_resolution)) + 1)
-        final, _ = _window_slice(map_index.final, grid, F.template_size(cfg.final_resolution, cfg.radius_m) // 2,
-                                 int(math.ceil(cfg.final_search_m / cfg.final_resolution)) + 1)
+        coarse_channels = coarse.channels * (inside_fraction(coarse.frame, grid.window) >= 0.5)
+        fine, _ = window_slice(map_index.fine, grid, F.template_size(cfg.fine_resolution, cfg.radius_m) // 2,
+                               _search_px(self._fine_reach_m(), cfg.fine_resolution))
+        final, _ = window_slice(map_index.final, grid, F.template_size(cfg.final_resolution, cfg.radius_m) // 2,
+                                _search_px(cfg.final_search_m, cfg.final_resolution))
         x0, y0, x1, y1 = grid.window
         use_places = 0 <= cfg.place_search_min_km2 <= (x1 - x0) * (y1 - y0) / 1e6
         # a whole map's view searches the map's own places: their caches are built with it (once per
@@ -506,7 +369,7 @@ class PyramidRetriever:
 
     def _local_canvas(self, window, grid, resolution, search_m, edge_sigma_m) -> LocalCanvas:
         size = F.template_size(resolution, self.config.radius_m)
-        extra = int(math.ceil(search_m / resolution)) + 1
+        extra = _search_px(search_m, resolution)
         c = F.map_canvas(window, grid.window, self.specs, resolution=resolution, pad=size // 2 + extra,
                          edge_sigma_m=edge_sigma_m)
         return LocalCanvas(c.channels, c.valid, c.frame, c.pad, extra)
@@ -989,39 +852,3 @@ class PyramidRetriever:
             for e in entries:
                 cells[e[0]] = e[1]
         return cells, entries
-
-
-def _inside_fraction(frame: MapFrame, bounds) -> np.ndarray:
-    """(H, W) share of each pixel of ``frame`` that lies inside ``bounds`` (world metres)."""
-    x0, y0, x1, y1 = bounds
-    fx0, fy0, fx1, fy1 = frame.bounds
-    res = frame.resolution
-    h, w = frame.shape
-    lo_x = fx0 + res * np.arange(w)
-    top_y = fy1 - res * np.arange(h)
-    ox = np.clip((np.minimum(lo_x + res, x1) - np.maximum(lo_x, x0)) / res, 0.0, 1.0)
-    oy = np.clip((np.minimum(top_y, y1) - np.maximum(top_y - res, y0)) / res, 0.0, 1.0)
-    return (oy[:, None] * ox[None, :]).astype(np.float32)
-
-
-def _window_slice(level: LocalCanvas, grid: SearchGrid, half: int, extra: int) -> tuple[LocalCanvas, int]:
-    """The part of a map-level canvas a window needs: positions from the first lattice point
-    inside the window's north-west corner, a border of ``half + extra`` pixels (a view)."""
-    res = level.frame.resolution
-    if extra > level.extra:
-        raise InputError(f"map index was built for a {level.extra - 1} px local search, this retriever needs "
-                         f"{extra - 1} px; rebuild it", key="search_m")
-    bx0, _, _, by1 = level.frame.bounds
-    x0, y0, x1, y1 = grid.window
-    # lattice index (from the canvas corner) of the first position inside the window
-    j0, i0 = grid_steps(x0, bx0, res, "up"), grid_steps(by1, y1, res, "up")
-    h = grid_steps(by1 - i0 * res, y0, res, "down") + 1
-    w = grid_steps(x1 - bx0, j0 * res, res, "down") + 1
-    pad = half + extra
-    r0, c0 = i0 - pad, j0 - pad
-    r1, c1 = i0 + h - 1 + pad, j0 + w - 1 + pad  # as a per-window canvas: positions - 1 + 2 pad
-    H, W = level.valid.shape
-    if r0 < 0 or c0 < 0 or r1 > H or c1 > W:
-        raise InputError(f"window {list(grid.window)} reaches past the map index's border", key="window")
-    frame = MapFrame((bx0 + c0 * res, by1 - r1 * res, bx0 + c1 * res, by1 - r0 * res), res)
-    return LocalCanvas(level.channels[:, r0:r1, c0:c1], level.valid[r0:r1, c0:c1], frame, pad, extra), pad
