@@ -545,67 +545,18 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
     allow_outside_paths : accept sample paths outside the dataset folder (absolute, or
         through ``..``), as dataset.json's ``"allow_outside_paths": true`` does.
     """
-    from .localizer import Localizer, LocalizerConfig
-
+    args = _check_arguments(dataset_dir, config, label=label, workers=workers, limit=limit, plots=plots,
+                            hooks={"on_result": on_result, "on_start": on_start, "on_note": on_note},
+                            scheduler=scheduler, allow_outside=allow_outside_paths)
+    cfg, label, workers = args.cfg, args.label, args.workers
     note = on_note or (lambda text: None)
-    if scheduler is not None:  # a malformed address or a missing extra is said before any work
-        from .dist import check_scheduler_address, require_distributed
-
-        check_scheduler_address(scheduler)
-        require_distributed()
-    if config is None:
-        from .presets import resolve
-
-        default_label, config = resolve(None)
-        label = label or default_label
-    # what a test suite has at hand: its bc.Dataset ("expected str, bytes or os.PathLike object, not
-    # Dataset") and its bc.Localizer ("expected a mapping of options, got <...Localizer object at 0x...>")
-    if isinstance(dataset_dir, Dataset):
-        allow_outside_paths = allow_outside_paths or dataset_dir.allow_outside
-        dataset_dir = dataset_dir.root
-    # a Localizer given is the one an in-process run localizes with (the demo builds one to check its
-    # preset; it was built twice more here)
-    given = config if isinstance(config, Localizer) else None
-    if given is not None:
-        config = config.config.to_mapping()
-    if label is not None and (not isinstance(label, str) or (label and not label.strip())
-                              or any(unicodedata.category(c) in ("Cc", "Zl", "Zp") for c in label)):
-        # a line break split report.md's title and eval-compare's row; 5 went into config.json as a number
-        raise ConfigError(f"label must be a name on one line (no control characters), got {label!r:.60}")
-    if not isinstance(plots, bool):  # plots="no" drew them
-        raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
-    for name, hook in (("on_result", on_result), ("on_start", on_start), ("on_note", on_note)):
-        if hook is not None and not callable(hook):  # on_result=5 raised TypeError after the first sample
-            raise ConfigError(f"{name} must be a function (or None), got {hook!r:.40}")
-    if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
-        raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
-                          f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")
-    if isinstance(config, os.PathLike):  # a preset file: "expected a mapping of options, got PosixPath(...)"
-        raise ConfigError(f"config must be a mapping of localizer options, got the path {str(config)!r}; a "
-                          f"preset file is bevclassic.presets.resolve({str(config)!r})[1]")
-    cfg = LocalizerConfig.from_mapping(config).to_mapping()
-    label = label or _preset_named(cfg) or "custom"
-    from .mapindex import supports_map_index
-
-    # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
-    retriever = (given if given is not None else Localizer(cfg)).retriever
-    map_indexed = supports_map_index(retriever)
-    # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too
-    # >= 1, as the CLI's --limit: 0 wrote a report of dashes and said nothing
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 1):
-        raise ConfigError(f"limit must be a whole number >= 1 (or None: every sample), got {limit!r}")
-    if isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1:
-        raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
-    limit = None if limit is None else int(limit)
-    workers = int(workers)
-    check_limits()  # a bad limit in the environment: one error here, not every sample's
     out = check_out_dir(out, option="out")  # a file there was "[Errno 17] File exists" (as the CLI's --out check)
-    ds = Dataset(dataset_dir, allow_outside=allow_outside_paths)
-    samples = ds.samples[:limit] if limit is not None else list(ds.samples)
+    ds = Dataset(args.dataset_dir, allow_outside=args.allow_outside)
+    samples = ds.samples[:args.limit] if args.limit is not None else list(ds.samples)
     from .registry import query_resolutions
 
     ds.preflight(samples, query_resolutions_m=query_resolutions(cfg))  # dataset-wide errors stop the run
-    segmenters = _preflight(ds, samples, cfg, retriever=retriever)
+    segmenters = _preflight(ds, samples, cfg, retriever=args.retriever)
     check_run_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
@@ -614,25 +565,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         notes.append(text)
         note(text)
 
-    # said when a map index would be saved at all: not where every map is a crop of one sample (indexed
-    # in memory anyway, mapindex.MapIndexStore)
-    from .mapindex import one_sample_map, samples_per_map
-
-    # a retriever that reads classes of its own (a learned model's, whatever they are called) says what it lacks
-    # through its classes_problem (_preflight); the others pick layers by raster.CLASSES. Told by the stage, not
-    # by the preset's name: a user's preset of the learned retriever was given the note of the others
-    unread = None if reads_own_classes(retriever) else unread_classes_problem(ds.classes)
-    if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
-        tell(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
-    uses = samples_per_map(ds.samples)
-    saved = not all(one_sample_map(uses, m) for m in uses)
-    unusable = _unusable_index_cache(ds) if map_indexed and saved else ""
-    if unusable:  # the index is then built in memory by each process, on every run: said, not silent
-        tell(unusable)
-    elif map_indexed and saved:
-        for text in _index_of_other_config(ds, uses, retriever):
-            tell(text)
-
+    for text in _dataset_notes(ds, args.retriever):
+        tell(text)
     with FolderLock(out) as lock:
         if lock.took_over_text:
             tell(lock.took_over_text)
@@ -653,73 +587,25 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         # call's config.json, or a call stopped while it drew its plots, did read as a finished run
         call = {"id": uuid.uuid4().hex[:16], "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         pred_path = out / PREDICTIONS_FILE
-        record = {"preset": label, "localizer": cfg, "call": call, "dataset": str(Path(dataset_dir).resolve()),
-                  "limit": limit, "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}
+        record = {"preset": label, "localizer": cfg, "call": call, "dataset": str(Path(args.dataset_dir).resolve()),
+                  "limit": args.limit, "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}
         if foreign and pred_path.is_file() and _holds_foreign_lines(pred_path):
             # marked in the same write as the config: a first call stopped before it read those lines (a bad
             # line, a Ctrl-C) left a config.json without the mark, and later calls scored them as this preset's
             record["foreign_lines"] = True
         for text in _check_config(out, record):
             tell(text)
-        wanted = {s.id for s in samples}
         digests = {s.id: ds.digest(s) for s in samples}
-        retry: set[str] = set()
-        if pred_path.exists():
-            earlier = read_predictions(pred_path, repair_torn_tail=True)
-            from .metrics import predictions_of_no_sample
-
-            gone = predictions_of_no_sample(ds, earlier)
-            if gone:  # a dataset shrunk since: scored by nobody (metrics.score_files scores it with ids=)
-                first = gone[0]
-                tell(f"{len(gone)} line(s) of {PREDICTIONS_FILE} name samples the dataset no longer holds (first: "
-                     f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
-            if foreign:
-                taken = sum(1 for k, p in earlier.items() if k in wanted and DIGEST_KEY not in p.extra)
-                if taken:  # recorded (config.json): the report and eval-compare say it on every later call too
-                    tell(f"{taken} line(s) of {PREDICTIONS_FILE} were there before this run (the folder had no "
-                         f"{CONFIG_FILE}): scored as they are, as if localized by preset {label!r} (the report and "
-                         f"{CONFIG_FILE} name this run's config, not what wrote them)")
-            retry = {k for k, p in earlier.items() if k in wanted and is_error(p)}
-            if retry:
-                tell(f"re-trying {len(retry)} sample(s) whose earlier run ended in an error")
-            # a dataset rewritten in place keeps its ids: an old pose must not be scored against a new
-            # truth (lines written before digests existed carry none and are kept)
-            changed = {k for k, p in earlier.items() if k in wanted and k not in retry
-                       and p.extra.get(DIGEST_KEY, digests[k]) != digests[k]}
-            if changed:
-                tell(f"{len(changed)} sample(s) changed since their prediction was written (their samples.jsonl "
-                     f"line, a file they name, or dataset.json's grid or classes): localizing them again")
-            if retry or changed:
-                _drop_lines(pred_path, retry | changed)
-            # not kept beside the run and its final read: two copies of 100,000 lines held 2.16 GB (probe22)
-            del earlier, gone
-
+        retry = _reconcile(pred_path, ds, digests, foreign=foreign, label=label, tell=tell)
         writer = PredictionWriter(pred_path, digests=digests, guard=lock.check)
         t0 = time.perf_counter()
         try:
-            done = {k for k in writer.done if k in wanted}
+            done = {k for k in writer.done if k in digests}
             todo = [s for s in order_by_window(ds, samples) if s.id not in done]
             if on_start is not None:
                 on_start(len(todo), len(done))
-            ids = [s.id for s in todo]
-            if scheduler is not None and ids:
-                from .dist import run_on_dask
-
-                run_on_dask(scheduler, str(ds.root.resolve()), cfg, ids, writer, on_result,
-                            allow_outside=ds.allow_outside)
-            elif workers <= 1 or len(ids) <= 1:
-                with _cv2_threads_kept():
-                    _init_state(str(ds.root), cfg, ds.allow_outside, localizer=given)
-                    try:
-                        for sid in ids:
-                            pred = _localize_one(sid)
-                            writer.write(pred)
-                            if on_result:
-                                on_result(pred)
-                    finally:
-                        _STATE.clear()
-            elif ids:
-                _run_pool(str(ds.root), cfg, ids, workers, writer, on_result, ds.allow_outside)
+            _run_samples(ds, cfg, [s.id for s in todo], writer, workers=workers, scheduler=scheduler,
+                         localizer=args.given, on_result=on_result)
         finally:
             writer.close()
         wall = time.perf_counter() - t0
@@ -729,28 +615,195 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
                            plots=plots, wall_s=wall, workers=workers, new=len(todo), call=call["id"],
                            foreign=_has_foreign_lines(out))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
+    errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
+    for text in _after_run_notes(metrics, errors, len(samples), frames=cfg.get("frames", 1)):
+        tell(text)
+    return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
+                   segmenters=segmenters, notes=tuple(notes), errors=len(errors), samples=len(samples))
+
+
+@dataclass(frozen=True)
+class _Arguments:
+    """:func:`evaluate`'s arguments, checked (:func:`_check_arguments`)."""
+
+    dataset_dir: str | Path
+    cfg: dict  # the resolved localizer config, as config.json records it
+    label: str
+    given: object  # the Localizer the caller gave (an in-process run localizes with it), or None
+    retriever: object
+    limit: int | None
+    workers: int
+    allow_outside: bool
+
+
+def _check_arguments(dataset_dir, config, *, label, workers, limit, plots, hooks: Mapping, scheduler,
+                     allow_outside: bool) -> _Arguments:
+    """Every argument of :func:`evaluate` checked before any file is touched, the config resolved (None: the
+    CLI's default preset) and its stages built once (an unknown stage or option raises here, not inside a pool
+    worker); ConfigError names the argument."""
+    from .localizer import Localizer, LocalizerConfig
+
+    if scheduler is not None:  # a malformed address or a missing extra is said before any work
+        from .dist import check_scheduler_address, require_distributed
+
+        check_scheduler_address(scheduler)
+        require_distributed()
+    if config is None:
+        from .presets import resolve
+
+        default_label, config = resolve(None)
+        label = label or default_label
+    # what a test suite has at hand: its bc.Dataset ("expected str, bytes or os.PathLike object, not
+    # Dataset") and its bc.Localizer ("expected a mapping of options, got <...Localizer object at 0x...>")
+    if isinstance(dataset_dir, Dataset):
+        allow_outside = allow_outside or dataset_dir.allow_outside
+        dataset_dir = dataset_dir.root
+    # a Localizer given is the one an in-process run localizes with (the demo builds one to check its
+    # preset; it was built twice more here)
+    given = config if isinstance(config, Localizer) else None
+    if given is not None:
+        config = config.config.to_mapping()
+    if label is not None and (not isinstance(label, str) or (label and not label.strip())
+                              or any(unicodedata.category(c) in ("Cc", "Zl", "Zp") for c in label)):
+        # a line break split report.md's title and eval-compare's row; 5 went into config.json as a number
+        raise ConfigError(f"label must be a name on one line (no control characters), got {label!r:.60}")
+    if not isinstance(plots, bool):  # plots="no" drew them
+        raise ConfigError(f"plots must be True or False, got {plots!r:.40}")
+    for name, hook in hooks.items():
+        if hook is not None and not callable(hook):  # on_result=5 raised TypeError after the first sample
+            raise ConfigError(f"{name} must be a function (or None), got {hook!r:.40}")
+    if isinstance(config, str):  # "expected a mapping of options, got 'accurate'" said what, not how
+        raise ConfigError(f"config must be a mapping of localizer options, got the string {config!r:.60}; a preset "
+                          f"by name is bc.preset({config!r:.40}) (or presets.resolve for a JSON file)")
+    if isinstance(config, os.PathLike):  # a preset file: "expected a mapping of options, got PosixPath(...)"
+        raise ConfigError(f"config must be a mapping of localizer options, got the path {str(config)!r}; a "
+                          f"preset file is bevclassic.presets.resolve({str(config)!r})[1]")
+    cfg = LocalizerConfig.from_mapping(config).to_mapping()
+    label = label or _preset_named(cfg) or "custom"
+    # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
+    retriever = (given if given is not None else Localizer(cfg)).retriever
+    # numbers.Integral: a count computed with numpy (np.int64(2)) is a whole number too
+    # >= 1, as the CLI's --limit: 0 wrote a report of dashes and said nothing
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Integral) or limit < 1):
+        raise ConfigError(f"limit must be a whole number >= 1 (or None: every sample), got {limit!r}")
+    if isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1:
+        raise ConfigError(f"workers must be >= 1 (a whole number), got {workers!r}")
+    check_limits()  # a bad limit in the environment: one error here, not every sample's
+    return _Arguments(dataset_dir, cfg, label, given, retriever, None if limit is None else int(limit), int(workers),
+                      allow_outside)
+
+
+def _dataset_notes(ds: Dataset, retriever) -> list[str]:
+    """What to tell before the run about the dataset and the retriever's map index cache: classes the retriever
+    does not read, a cache that cannot be written, an index of a map cached for another config."""
+    from .mapindex import one_sample_map, samples_per_map, supports_map_index
+
+    notes = []
+    # a retriever that reads classes of its own (a learned model's, whatever they are called) says what it lacks
+    # through its classes_problem (_preflight); the others pick layers by raster.CLASSES. Told by the stage, not
+    # by the preset's name: a user's preset of the learned retriever was given the note of the others
+    unread = None if reads_own_classes(retriever) else unread_classes_problem(ds.classes)
+    if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
+        notes.append(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
+    # said when a map index would be saved at all: not where every map is a crop of one sample (indexed
+    # in memory anyway, mapindex.MapIndexStore)
+    uses = samples_per_map(ds.samples)
+    saved = supports_map_index(retriever) and not all(one_sample_map(uses, m) for m in uses)
+    unusable = _unusable_index_cache(ds) if saved else ""
+    if unusable:  # the index is then built in memory by each process, on every run: said, not silent
+        notes.append(unusable)
+    elif saved:
+        notes.extend(_index_of_other_config(ds, uses, retriever))
+    return notes
+
+
+def _reconcile(pred_path: Path, ds: Dataset, digests: Mapping[str, str], *, foreign: bool, label: str,
+               tell: Callable[[str], None]) -> set[str]:
+    """Bring the run folder's earlier predictions in line with the samples to run now (``digests``: {id:
+    :meth:`~bevclassic.dataset.Dataset.digest`}): the lines of samples whose earlier run ended in an error, or
+    whose sample changed since, are dropped (to be localized again); what was found is told. Returns the ids
+    re-tried for an error."""
+    if not pred_path.exists():
+        return set()
+    earlier = read_predictions(pred_path, repair_torn_tail=True)
+    from .metrics import predictions_of_no_sample
+
+    gone = predictions_of_no_sample(ds, earlier)
+    if gone:  # a dataset shrunk since: scored by nobody (metrics.score_files scores it with ids=)
+        first = gone[0]
+        tell(f"{len(gone)} line(s) of {PREDICTIONS_FILE} name samples the dataset no longer holds (first: "
+             f"{first.id}, line {first.source[1] if first.source else '?'}): kept, not scored")
+    if foreign:
+        taken = sum(1 for k, p in earlier.items() if k in digests and DIGEST_KEY not in p.extra)
+        if taken:  # recorded (config.json): the report and eval-compare say it on every later call too
+            tell(f"{taken} line(s) of {PREDICTIONS_FILE} were there before this run (the folder had no "
+                 f"{CONFIG_FILE}): scored as they are, as if localized by preset {label!r} (the report and "
+                 f"{CONFIG_FILE} name this run's config, not what wrote them)")
+    retry = {k for k, p in earlier.items() if k in digests and is_error(p)}
+    if retry:
+        tell(f"re-trying {len(retry)} sample(s) whose earlier run ended in an error")
+    # a dataset rewritten in place keeps its ids: an old pose must not be scored against a new
+    # truth (lines written before digests existed carry none and are kept)
+    changed = {k for k, p in earlier.items() if k in digests and k not in retry
+               and p.extra.get(DIGEST_KEY, digests[k]) != digests[k]}
+    if changed:
+        tell(f"{len(changed)} sample(s) changed since their prediction was written (their samples.jsonl "
+             f"line, a file they name, or dataset.json's grid or classes): localizing them again")
+    if retry or changed:
+        _drop_lines(pred_path, retry | changed)
+    return retry
+
+
+def _run_samples(ds: Dataset, cfg: dict, ids: list[str], writer: PredictionWriter, *, workers: int,
+                 scheduler: str | None, localizer, on_result) -> None:
+    """Localize the samples ``ids`` (in that order, window-ordered) into ``writer``: on a Dask cluster
+    (``scheduler``), in this process (one worker, or one sample; with the caller's ``localizer`` when given,
+    OpenCV's thread count put back as it was), or in one process pool."""
+    if not ids:
+        return
+    if scheduler is not None:
+        from .dist import run_on_dask
+
+        run_on_dask(scheduler, str(ds.root.resolve()), cfg, ids, writer, on_result, allow_outside=ds.allow_outside)
+    elif workers <= 1 or len(ids) <= 1:
+        with _cv2_threads_kept():
+            _init_state(str(ds.root), cfg, ds.allow_outside, localizer=localizer)
+            try:
+                for sid in ids:
+                    pred = _localize_one(sid)
+                    writer.write(pred)
+                    if on_result:
+                        on_result(pred)
+            finally:
+                _STATE.clear()
+    else:
+        _run_pool(str(ds.root), cfg, ids, workers, writer, on_result, ds.allow_outside)
+
+
+def _after_run_notes(metrics: Mapping, errors: Sequence[Prediction], n_samples: int, *, frames: int) -> list[str]:
+    """What to tell after the run: an uncalibrated p_2m, samples that ended in an error (the first one's reason),
+    samples localized with fewer frames than ``frames``."""
+    notes = []
     if metrics.get("p_2m_uncalibrated"):
-        tell(f"p_2m is not calibrated here: {metrics['p_2m_uncalibrated']}")
+        notes.append(f"p_2m is not calibrated here: {metrics['p_2m_uncalibrated']}")
     # a sample that raised scores as a miss like a decline: without a word, a broken option or file
     # reads as a bad localizer (every sample 0 %)
-    errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
     if errors:
         first = errors[0]
         where = f"predictions.jsonl:{first.source[1]}" if first.source else "predictions.jsonl"
         reason = " ".join(str(first.extra.get("reason", ""))[len(ERROR_PREFIX):].split())
         if len(reason) > 300:  # cut mid-word, it read as the whole reason ("... the model does not r")
             reason = f"{reason[:300]}... (cut: the whole reason is in {where})"
-        tell(f"{len(errors)} of {len(samples)} sample(s) ended in an error, not a decline: they score as misses "
-             f"and are re-tried when this command runs again; first: {first.id} ({where}): {reason}")
-    want = cfg.get("frames", 1)
-    fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < want}
+        notes.append(f"{len(errors)} of {n_samples} sample(s) ended in an error, not a decline: they score as "
+                     f"misses and are re-tried when this command runs again; first: {first.id} ({where}): {reason}")
+    fewer = {int(k): n for k, n in metrics["frames_used"].items() if int(k) < frames}
     if fewer:
-        tell(f"frames={want}, but {sum(fewer.values())} of {sum(metrics['frames_used'].values())} sample(s) were "
-             f"localized with fewer (at most {max(fewer)}): their history is shorter, a history frame cannot reach "
-             "the query (validate names it), or their BEV is built from sensors, into which no history query raster "
-             "is fused (a lidar BEV accumulates sensors.lidar_history up to the segmenter's max_history)")
-    return EvalRun(out, metrics, len(todo), len(done), wall, tuple(files), retried=len(retry),
-                   segmenters=segmenters, notes=tuple(notes), errors=len(errors), samples=len(samples))
+        notes.append(f"frames={frames}, but {sum(fewer.values())} of {sum(metrics['frames_used'].values())} "
+                     f"sample(s) were localized with fewer (at most {max(fewer)}): their history is shorter, a "
+                     "history frame cannot reach the query (validate names it), or their BEV is built from "
+                     "sensors, into which no history query raster is fused (a lidar BEV accumulates "
+                     "sensors.lidar_history up to the segmenter's max_history)")
+    return notes
 
 
 def _preset_named(cfg: Mapping) -> str | None:
