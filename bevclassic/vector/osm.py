@@ -265,8 +265,6 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     node_index : pyosmium location index (``flex_mem``, ``sparse_mem_array``,
         ``dense_file_array,/tmp/nodes.idx``, ...).
     """
-    import osmium
-
     path = Path(path)
     src = str(path)
     if not path.is_file():
@@ -278,11 +276,41 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     def note(what: str, n: int = 1):
         _note(notes, what, n)
 
-    roads: list[_Road] = []
-    walks: list[tuple[str, np.ndarray, float]] = []        # (id, lonlat, width)
-    crossings_w: list[tuple[str, np.ndarray]] = []          # footway=crossing ways
-    areas: list[tuple[str, str, object]] = []              # (id, class, shapely lon/lat geometry)
-    special: dict[int, tuple[tuple[str, ...], dict]] = {}   # node id -> (kinds, tags)
+    osm = _collect(path, note, notes, signal_stop_lines=signal_stop_lines, node_index=node_index)
+    proj, walk_xy, crossing_xy = _project(osm, projection, path)
+    repairs: list = []
+    right = -1.0 if driving_side == "right" else 1.0        # shapely offset: + = left
+    features, lanes_out = _road_features(osm.roads, right, src, repairs)
+    features += _walk_features(osm.walks, walk_xy, src, repairs)
+    features += _area_features(osm.areas, proj, src, repairs)
+    features += _crossing_features(osm.crossings, crossing_xy, features, note, src, repairs)
+    features += _node_features(osm.roads, osm.special, note, src, repairs, right)
+    notes_t = tuple(f"skipped {n} {k}" if not k.startswith("ignored") else f"{k}: {n}x"
+                    for k, n in sorted(notes.items()))
+    return VectorMap(tuple(features), frame=f"osm:{proj.name}", source=src, repairs=tuple(repairs), notes=notes_t,
+                     lanes=tuple(lanes_out), projection=proj)
+
+
+class _Collected:
+    """What :func:`_collect` keeps of a file, in lon/lat: the roads, walkways, crossing ways, areas and the
+    nodes that become crossings or stop lines."""
+
+    def __init__(self):
+        self.roads: list[_Road] = []
+        self.walks: list[tuple[str, np.ndarray, float]] = []        # (id, lonlat, width)
+        self.crossings: list[tuple[str, np.ndarray]] = []           # footway=crossing ways
+        self.areas: list[tuple[str, str, object]] = []              # (id, class, shapely lon/lat geometry)
+        self.special: dict[int, tuple[tuple[str, ...], dict]] = {}  # node id -> (kinds, tags)
+
+
+def _collect(path: Path, note, notes: dict[str, int], *, signal_stop_lines: bool, node_index: str) -> _Collected:
+    """One pass of pyosmium over the file: each element sorted by its tags into :class:`_Collected`, what is
+    skipped counted in ``notes`` (through ``note``). A value libosmium refuses is an InputError naming the
+    file, and in a plain ``.osm`` the line and the element."""
+    import osmium
+
+    osm = _Collected()
+    roads, walks, crossings_w, areas, special = osm.roads, osm.walks, osm.crossings, osm.areas, osm.special
     wkb = osmium.geom.WKBFactory()
     keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
     gone = _editor_deleted(path)
@@ -377,29 +405,36 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
         # were ValueError tracebacks): a plain .osm is searched for it
         line, key = _locate_xml_value(path, str(e))
         raise InputError(f"cannot read OSM data ({e})", file=path, line=line, key=key) from None
+    return osm
 
-    # -- one projection for everything drawn ---------------------------------------------
-    parts = [r.lonlat for r in roads] + [w[1] for w in walks] + [c[1] for c in crossings_w]
-    parts += [shapely.get_coordinates(g) for _, _, g in areas]
+
+def _project(osm: _Collected, projection, path: Path):
+    """One projection for everything drawn (``projection``, or the one :func:`~bevclassic.geodesy.projection_for`
+    picks for all the collected points): sets each road's ``xy``; returns (projection, the walkways' xy, the
+    crossing ways' xy), in their order. The way vertices go through one pyproj call."""
+    parts = [r.lonlat for r in osm.roads] + [w[1] for w in osm.walks] + [c[1] for c in osm.crossings]
+    parts += [shapely.get_coordinates(g) for _, _, g in osm.areas]
     parts += [np.array([[0.0, 0.0]])[:0]]
     allpts = np.concatenate(parts)
     if not len(allpts):
         raise InputError("no roads, walkways or parking areas in the file (is it an OSM extract?)", file=path)
     proj = projection if isinstance(projection, Projection) else \
         projection_for(allpts[:, 1], allpts[:, 0], kind=projection)
-    # one pyproj call for every way vertex, handed back in the order of the parts
     xy_all = proj.forward(allpts[:, 1], allpts[:, 0])
     ends = np.cumsum([len(q) for q in parts])
-    n_ways = len(roads) + len(walks) + len(crossings_w)
+    n_ways = len(osm.roads) + len(osm.walks) + len(osm.crossings)
     way_xy = iter(np.split(xy_all[:ends[n_ways - 1]] if n_ways else xy_all[:0], ends[:n_ways - 1]))
-
-    def fwd(lonlat):
-        return proj.forward(lonlat[:, 1], lonlat[:, 0])
-
-    features, repairs, lanes_out = [], [], []
-    right = -1.0 if driving_side == "right" else 1.0        # shapely offset: + = left
-    for r in roads:
+    for r in osm.roads:
         r.xy = next(way_xy)
+    walk_xy = [next(way_xy) for _ in osm.walks]
+    return proj, walk_xy, [next(way_xy) for _ in osm.crossings]
+
+
+def _road_features(roads: list[_Road], right: float, src: str, repairs: list) -> tuple[list, list]:
+    """(features, lane centrelines) of the roads: each carriageway, its sidewalks and, on a two-way road of
+    two lanes or more, its centre divider."""
+    features, lanes_out = [], []
+    for r in roads:
         line = LineString(r.xy)
         if line.length <= 0:
             continue
@@ -419,20 +454,38 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
             features.append(make_line(r.xy, id=f"{r.id}.centre", cls="divider", width_m=_DIVIDER[0],
                                       dash_m=_DIVIDER[1], source=src))
         lanes_out.extend(_lane_lines(line, r, right))
-    for wid, lonlat, w in walks:
-        line = LineString(next(way_xy))
+    return features, lanes_out
+
+
+def _walk_features(walks, walk_xy, src: str, repairs: list) -> list:
+    """The walkway ways as walkway areas of their width."""
+    features = []
+    for (wid, _, w), xy in zip(walks, walk_xy):
+        line = LineString(xy)
         if line.length > 0:
             f = _area(line.buffer(w / 2, cap_style="round", join_style="round"), id=wid, cls="walkway", src=src,
                       repairs=repairs)
             if f is not None:
                 features.append(f)
+    return features
+
+
+def _area_features(areas, proj: Projection, src: str, repairs: list) -> list:
+    """The tagged areas (car parks, pedestrian areas), projected."""
+    def fwd(lonlat):
+        return proj.forward(lonlat[:, 1], lonlat[:, 0])
+
+    features = []
     for aid, cls, g in areas:
-        g = shapely.transform(g, fwd)
-        f = _area(g, id=aid, cls=cls, src=src, repairs=repairs)
+        f = _area(shapely.transform(g, fwd), id=aid, cls=cls, src=src, repairs=repairs)
         if f is not None:
             features.append(f)
+    return features
 
-    road_polys = [f.geometry for f in features if f.cls == "drivable_area"]
+
+def _crossing_features(crossings, crossing_xy, drawn: list, note, src: str, repairs: list) -> list:
+    """The crossing ways as bands across the carriageways among ``drawn`` that they meet."""
+    road_polys = [f.geometry for f in drawn if f.cls == "drivable_area"]
     tree = shapely.STRtree(road_polys) if road_polys else None
 
     def carriageway_near(g):
@@ -441,8 +494,9 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
         idx = tree.query(g)
         return shapely.union_all([road_polys[i] for i in idx]) if len(idx) else Polygon()
 
-    for wid, lonlat in crossings_w:
-        line = LineString(next(way_xy))
+    features = []
+    for (wid, _), xy in zip(crossings, crossing_xy):
+        line = LineString(xy)
         if line.length <= 0:
             continue
         band = line.buffer(CROSSING_DEPTH_M / 2, cap_style="flat")
@@ -452,11 +506,7 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
             note("crossing ways that meet no road")
         else:
             features.append(f)
-    features += _node_features(roads, special, note, src, repairs, right)
-    notes_t = tuple(f"skipped {n} {k}" if not k.startswith("ignored") else f"{k}: {n}x"
-                    for k, n in sorted(notes.items()))
-    return VectorMap(tuple(features), frame=f"osm:{proj.name}", source=src, repairs=tuple(repairs), notes=notes_t,
-                     lanes=tuple(lanes_out), projection=proj)
+    return features
 
 
 def _osmium_file(osmium, path: Path):
