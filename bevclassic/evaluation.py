@@ -57,6 +57,7 @@ from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from ._checks import is_finite_number
 from ._io import (FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, json_loads,
                   listing, read_jsonl)
 from .dataset import Dataset, Sample, unread_classes_problem
@@ -1062,9 +1063,7 @@ def _run_pool(root: str, cfg: dict, ids: list[str], workers: int, writer: Predic
 
 def _seconds(v) -> float | None:
     """``v`` as a finite number of seconds, else None (a key of a line this run may not have written)."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        return None
-    return float(v)
+    return float(v) if is_finite_number(v) else None
 
 
 def _timing(preds: Mapping[str, Prediction], ids: Sequence[str]) -> dict:

@@ -6,11 +6,11 @@ the north edge, column 0 the west edge, like the map.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from ._checks import is_finite_number
 from .geometry import MapFrame, four_numbers
 
 __all__ = ["SearchGrid", "GridSpecError", "grid_spec", "grid_shape", "grid_for", "window_in"]
@@ -63,8 +63,7 @@ def grid_spec(grid_cells=None, cell_m=None, *, pairs: bool = True,
         if grid_cells is not None:  # one would be dropped without a word (the reader refuses the pair)
             raise GridSpecError("cell_m", f"give grid_cells or cell_m, not both (got {grid_cells!r} and "
                                           f"{cell_m!r})")
-        if (isinstance(cell_m, bool) or not isinstance(cell_m, (int, float, np.integer, np.floating))
-                or not math.isfinite(cell_m) or cell_m <= 0):
+        if not is_finite_number(cell_m, positive=True):
             raise GridSpecError("cell_m", f"must be a positive number of metres, got {cell_m!r}")
         return None, float(cell_m)
     cells = default if grid_cells is None else grid_cells

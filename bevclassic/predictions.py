@@ -8,13 +8,13 @@ killed run loses at most the line being written, which :func:`read_predictions` 
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from . import _io
+from ._checks import finite_number, is_finite_number
 from ._io import named_os_error, read_jsonl
 from .errors import InputError
 from .geometry import Pose2D
@@ -40,7 +40,7 @@ class Hypothesis:
 
 
 def _probability(v, *, key, **where) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= float(v) <= 1.0):
+    if not is_finite_number(v) or not 0.0 <= float(v) <= 1.0:
         raise InputError(f"must be a number in [0, 1], got {v!r}", key=key, **where)
     return float(v)
 
@@ -110,8 +110,7 @@ class Prediction:
         score = d.get("score", 0.0)
         time_s = d.get("time_s", 0.0)
         for k, v in (("score", score), ("time_s", time_s)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise InputError(f"must be a finite number, got {v!r}", key=k, **where)
+            finite_number(v, key=k, **where)
         if time_s < 0:
             raise InputError(f"must be >= 0 (seconds), got {time_s!r}", key="time_s", **where)
         p_2m = d.get("p_2m")

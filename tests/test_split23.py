@@ -281,3 +281,44 @@ def test_the_pyramid_indexes_have_their_module_and_keep_their_old_import_path():
         assert getattr(pyramid, name) is getattr(pyramid_index, name) and getattr(pyramid, name).__module__ == \
             "bevclassic.retrieval.pyramid_index"
     assert pyramid.PyramidRetriever.map_index_class is pyramid_index.PyramidMapIndex
+
+
+# --- one "finite number" check -------------------------------------------------------------------------
+def test_one_finite_number_check_answers_alike_for_the_dataset_the_predictions_and_the_grid():
+    import math
+
+    import numpy as np
+
+    from bevclassic.dataset import Sample
+    from bevclassic.errors import DatasetError, InputError
+    from bevclassic.grid import GridSpecError, grid_spec
+    from bevclassic.predictions import Prediction
+
+    good = [2, 0.5, np.int64(3), np.float32(0.25)]
+    bad = [True, "0.5", math.nan, math.inf, None, [1]]
+    for v in good:
+        # numpy's numbers: the grid took them, the dataset reader and the predictions refused np.int64 / float32
+        assert Sample.from_dict({"id": "a", "map": "m.png", "query": "q.png", "query_resolution_m": v}
+                                ).query_resolution_m == float(v)
+        assert Prediction.from_dict({"id": "a", "score": v, "time_s": v, "p_2m": v / 4}).score == float(v)
+        assert grid_spec(cell_m=v) == (None, float(v))
+    for v in bad:
+        with pytest.raises(DatasetError, match="key 'query_resolution_m': must be a finite number"):
+            Sample.from_dict({"id": "a", "map": "m.png", "query": "q.png", "query_resolution_m": v}, line=2)
+        with pytest.raises(InputError, match="key 'score': must be a finite number"):
+            Prediction.from_dict({"id": "a", "score": v})
+        if v is not None:  # no cell_m: a square grid
+            with pytest.raises(GridSpecError, match="cell_m: must be a positive number of metres"):
+                grid_spec(cell_m=v)
+
+
+def test_is_finite_number():
+    import numpy as np
+
+    from bevclassic._checks import finite_number, is_finite_number
+
+    assert [is_finite_number(v) for v in (0, -1.5, np.uint8(7), 10 ** 400, True, np.nan, "1", b"1")] == [
+        True, True, True, False, False, False, False, False]
+    assert not is_finite_number(0, positive=True) and is_finite_number(1e-300, positive=True)
+    with pytest.raises(ValueError, match="x.json:3, key 'k': must be positive, got -2"):
+        finite_number(-2, positive=True, key="k", file="x.json", line=3)

@@ -17,6 +17,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .._checks import is_finite_number
 from .._io import load_json
 from ..errors import InputError
 
@@ -378,7 +379,7 @@ def nuscenes_rig(calib_path: str | Path, *, names: Sequence[str] = NUSCENES_CAME
 
     def size(m, k, key):
         v = field(m, k, key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0 or v != int(v):
+        if not is_finite_number(v, positive=True) or v != int(v):
             raise InputError(f"must be a positive whole number of pixels, got {v!r}", file=path, key=f"{key}.{k}")
         return int(v)
 

@@ -2,12 +2,12 @@
 (:class:`Sample`), each parsed and checked with errors naming the file, the line and the key."""
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
 
+from .._checks import finite_number
 from ..errors import DatasetError, InputError
 from ..geometry import Pose2D
 from ..lidar.io import LIDAR_FORMATS  # one list, owned by the readers
@@ -22,11 +22,7 @@ FORMAT_VERSION = 1
 
 # --- small parsing helpers -----------------------------------------------------------
 def _num(v, *, file, line, key, positive=False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise DatasetError(f"must be a finite number, got {v!r}", file=file, line=line, key=key)
-    if positive and v <= 0:
-        raise DatasetError(f"must be positive, got {v!r}", file=file, line=line, key=key)
-    return float(v)
+    return finite_number(v, positive=positive, file=file, line=line, key=key, error=DatasetError)
 
 
 def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from .._checks import is_finite_number
 from ..errors import DatasetError, InputError
 from ..geometry import MapFrame, Pose2D
 from ..raster import BEVRaster
@@ -158,7 +159,7 @@ def _sweep_out_of_reach(rec) -> str | None:
     if not isinstance(rel, Mapping):
         return None
     x, y = rel.get("x"), rel.get("y")
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (x, y)):
+    if not all(is_finite_number(v) for v in (x, y)):
         return None
     d = math.hypot(x, y)
     if d <= SWEEP_REACH_M:
@@ -174,6 +175,6 @@ def _yaws(s: Sample) -> list[tuple[str, float]]:
     out += [(f"history[{j}].rel_pose.yaw", h.rel_pose.yaw) for j, h in enumerate(s.history)]
     for j, rec in enumerate((s.sensors or {}).get("lidar_history") or []):
         rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
-        if isinstance(rel, Mapping) and isinstance(rel.get("yaw"), (int, float)) and not isinstance(rel["yaw"], bool):
+        if isinstance(rel, Mapping) and is_finite_number(rel.get("yaw")):
             out.append((f"sensors.lidar_history[{j}].rel_pose.yaw", float(rel["yaw"])))
     return out

@@ -9,6 +9,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .._checks import is_finite_number
 from ..errors import ConfigError
 from .features import FEATURES, MISSING
 
@@ -27,7 +28,7 @@ SLIDE_CAP_M = 8.0
 def _slide_cap_m(raw, where: str) -> float:
     """A table's ``slide_cap_m``: a JSON number of metres, at least 0.5 (a plateau's L / 4 m
     placements are 4 m apart, so a bound under a metre would hold every pose to almost 0)."""
-    if isinstance(raw, bool) or not isinstance(raw, (int, float)) or not (math.isfinite(raw) and raw >= 0.5):
+    if not is_finite_number(raw) or raw < 0.5:
         raise ConfigError(f"{where}: slide_cap_m must be a number of metres >= 0.5, got {raw!r}")
     return float(raw)
 
