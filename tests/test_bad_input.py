@@ -362,8 +362,8 @@ def test_preflight_reads_headers_not_pixels(tmp_path, monkeypatch):
     lines = _lines(root)
     _write_lines(root, lines + [dict(lines[1], id=f"x{i}") for i in range(20)])
     decoded = []
-    real = D.read_bitmask_png
-    monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
+    real = D.reader.read_bitmask_png  # the reader's decoder
+    monkeypatch.setattr(D.reader, "read_bitmask_png", lambda p, *a, **k: decoded.append(p) or real(p, *a, **k))
     D.Dataset(root).preflight(query_resolutions_m=(4.0,))
     assert len(decoded) == 2, decoded
 
@@ -730,9 +730,10 @@ def test_eval_compare_names_the_metrics_file_and_key_it_cannot_read(tmp_path, ca
 def test_a_line_without_end_is_refused_at_the_line_limit_not_read_whole(tmp_path, monkeypatch):
     """A samples.jsonl that is really a binary file (no newline in gigabytes) was read into
     memory whole before its first line failed; lines are now read up to a cap."""
+    import bevclassic._io
     import bevclassic.dataset as D
 
-    monkeypatch.setattr(D, "MAX_LINE_BYTES", 1000)
+    monkeypatch.setattr(bevclassic._io, "MAX_LINE_BYTES", 1000)  # the one limit of the JSON-lines reader
     p = tmp_path / "samples.jsonl"
     p.write_bytes(b'{"id": "a"}\n' + b"x" * 5000)
     seen = []
@@ -749,9 +750,9 @@ def test_torn_tail_repair_reads_the_tail_only_and_keeps_every_finished_line(tmp_
     assert list(read_predictions(p, repair_torn_tail=True)) == ["a"] and p.read_text() == done
     p.write_text(done + '{"id": "b", "ok": false}')  # complete, only its newline missing
     assert list(read_predictions(p, repair_torn_tail=True)) == ["a", "b"] and p.read_text().endswith("}\n")
-    import bevclassic.dataset as D
+    import bevclassic._io
 
-    monkeypatch.setattr(D, "MAX_LINE_BYTES", 1000)
+    monkeypatch.setattr(bevclassic._io, "MAX_LINE_BYTES", 1000)
     p.write_bytes(done.encode() + b"x" * 5000)  # not ours: refused, not cut
     with pytest.raises(InputError, match="last line longer than 1000 bytes"):
         read_predictions(p, repair_torn_tail=True)
@@ -858,8 +859,8 @@ def test_only_the_history_frames_used_are_decoded(tmp_path, monkeypatch):
     _write_lines(root, lines)
     ds = D.Dataset(root)
     decoded = []
-    real = D.read_bitmask_png
-    monkeypatch.setattr(D, "read_bitmask_png", lambda path, *a, **k: decoded.append(path) or real(path, *a, **k))
+    real = D.reader.read_bitmask_png  # the reader's decoder
+    monkeypatch.setattr(D.reader, "read_bitmask_png", lambda p, *a, **k: decoded.append(p) or real(p, *a, **k))
     _, history = load_inputs(ds, ds["s0"], frames=4)
     assert [rel.x for _, rel in history] == [-3.0, -2.0, -1.0]  # the last three, oldest first
     assert len(decoded) == 1 + 3, len(decoded)

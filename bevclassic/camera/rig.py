@@ -17,6 +17,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .._checks import is_finite_number
 from .._io import load_json
 from ..errors import InputError
 
@@ -314,18 +315,14 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
     -------
     list of (Camera, (H, W, 3) uint8 RGB image or None)
     """
-    cams = sensors.get("cameras", []) if isinstance(sensors, Mapping) else None
-    if not isinstance(cams, list):
-        raise InputError("must be a list", file=file_for_errors, line=line, key="sensors.cameras")
+    from ..dataset import check_camera_records
+
+    cams = check_camera_records(sensors.get("cameras", []) if isinstance(sensors, Mapping) else None,
+                                file=file_for_errors, line=line)
     root = Path(root) if root is not None else Path(".")
     out = []
     for j, c in enumerate(cams):
         k = f"sensors.cameras[{j}]"
-        if not isinstance(c, Mapping):
-            raise InputError("must be an object", file=file_for_errors, line=line, key=k)
-        for req in ("name", "image", "K", "T_ego_cam"):
-            if req not in c:
-                raise InputError("missing required key", file=file_for_errors, line=line, key=f"{k}.{req}")
         img = None
         if load_images:
             img = read_image(root / c["image"], key=f"{k}.image", file_for_errors=file_for_errors, line=line)
@@ -382,7 +379,7 @@ def nuscenes_rig(calib_path: str | Path, *, names: Sequence[str] = NUSCENES_CAME
 
     def size(m, k, key):
         v = field(m, k, key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0 or v != int(v):
+        if not is_finite_number(v, positive=True) or v != int(v):
             raise InputError(f"must be a positive whole number of pixels, got {v!r}", file=path, key=f"{key}.{k}")
         return int(v)
 
