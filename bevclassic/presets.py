@@ -136,7 +136,9 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     else:
         base = preset(os.fspath(name_or_file))
         label = os.fspath(name_or_file)
-    if isinstance(base.get("localizer"), Mapping) and "dataset" in base:
+    from .evaluation import is_run_config
+
+    if is_run_config(base):
         # a run folder's config.json: its resolved localizer reproduces that run
         label = base["preset"] if isinstance(base.get("preset"), str) else label
         base = base["localizer"]

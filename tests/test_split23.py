@@ -168,23 +168,33 @@ def _die_on_two(x):  # runs in a pool worker: the process dies as the OOM killer
     return x
 
 
-def _square_late_first(x):
+def _square_late_first(item):
+    """Item 0 finishes only after item 1 has (on the other worker), whatever the machine's load: a sleep of
+    0.3 s was not always enough on two busy cores."""
     import time
 
-    time.sleep(0.3 if x == 0 else 0.0)
+    x, marker = item
+    if x == 1:
+        Path(marker).write_text("done")
+    if x == 0:
+        t0 = time.monotonic()
+        while not Path(marker).exists() and time.monotonic() - t0 < 60:
+            time.sleep(0.01)
     return x * x
 
 
-def test_the_benchmarks_pool_is_the_librarys_and_a_dead_worker_is_its_error(monkeypatch):
+def test_the_benchmarks_pool_is_the_librarys_and_a_dead_worker_is_its_error(monkeypatch, tmp_path):
     from bevclassic.errors import WorkerDiedError
     from bevclassic.evaluation import pool_map
 
     C = load_eval("_common")
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "eval"))  # the workers import it
-    assert list(C.pool_map(_square_late_first, range(5), 2)) == [0, 1, 4, 9, 16]
-    # as they finish: the slow first item comes last
-    got = list(pool_map(_square_late_first, range(5), 2, ordered=False))
-    assert sorted(got) == [0, 1, 4, 9, 16] and got[-1] == 0
+    items = [(x, str(tmp_path / "first")) for x in range(5)]
+    assert list(C.pool_map(_square_late_first, items, 2)) == [0, 1, 4, 9, 16]
+    # as they finish: the first item, held until the second is done, does not come first
+    items = [(x, str(tmp_path / "second")) for x in range(5)]
+    got = list(pool_map(_square_late_first, items, 2, ordered=False))
+    assert sorted(got) == [0, 1, 4, 9, 16] and got[0] != 0 and got.index(1) < got.index(0)
     # the benchmarks' own pool raised a RuntimeError of its own words, the library WorkerDiedError
     with pytest.raises(WorkerDiedError, match="a benchmark worker process died"):
         list(C.pool_map(_die_on_two, range(4), 2))
