@@ -56,14 +56,24 @@ class MapStore:
         Search-window edge; the map canvas is grown to at least this size (an empty
         margin is "nothing there", which is what the map says about it).
     mode : {"auto", "shared", "per-sample"}
+    cell_m : float, optional
+        The shared map's edges are grown (outwards, on the world's grid of ``cell_m``) to whole
+        multiples of ``cell_m``: a whole-map dataset's cells (format key ``cell_m``) must tile it.
     """
 
     def __init__(self, writer: DatasetWriter, vmap: VectorMap, *, name: str, resolution: float = 0.5,
-                 window_m: float = 500.0, mode: str = "auto", margin_m: float = 0.0):
+                 window_m: float = 500.0, mode: str = "auto", margin_m: float = 0.0, cell_m: float | None = None):
         if mode not in ("auto", "shared", "per-sample"):
             raise ValueError(f"mode must be auto, shared or per-sample, got {mode!r}")
         self.writer, self.vmap, self.name, self.resolution = writer, vmap, name, resolution
         self.frame = map_frame_for(vmap.bounds, resolution, margin_m=margin_m, min_size_m=window_m)
+        if cell_m is not None:
+            if mode == "per-sample":
+                raise ValueError("cells over the whole map (cell_m) need one shared map, not map_mode per-sample")
+            mode = "shared"
+            # cell_m is a whole number of pixels (checked by the caller), so the cell grid is on the pixel grid
+            bounds = MapFrame.snap_bounds(self.frame.bounds, cell_m)
+            self.frame = MapFrame(tuple(round(v, 9) for v in bounds), resolution)
         h, w = self.frame.shape
         self.mode = mode if mode != "auto" else ("shared" if h * w <= SHARED_MAX_PX else "per-sample")
         self._shared: MapRaster | None = None

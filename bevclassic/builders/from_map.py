@@ -22,21 +22,34 @@ from typing import Callable
 
 from .._io import atomic_write_text
 from ..dataset import DatasetWriter, HistoryFrame, Sample
+from ..errors import InputError
 from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, check_raster_size, positive_finite
 from ..synth.search_window import perturbed_window, sample_rng
 from ..vector.model import VectorMap
 from .common import BuildSummary, MapStore, RoadSampler, poses_back_along, sample_road_pose
 
-__all__ = ["build_from_map"]
+__all__ = ["build_from_map", "check_cell_m"]
 
 _POSE, _CORRUPT, _HISTORY = 0, 1, 2
+
+
+def check_cell_m(cell_m, resolution: float, map_mode: str = "auto", *, key: str = "cell_m") -> None:
+    """Refuse a whole-map cell edge that cannot tile a shared map on its pixels (an
+    :class:`~bevclassic.errors.InputError` naming ``key``); None (windows) passes."""
+    if cell_m is None:
+        return
+    n_px = positive_finite(cell_m, what="the cell edge (metres)", key=key) / positive_finite(resolution, what="resolution")
+    if abs(n_px - round(n_px)) > 1e-9:
+        raise InputError(f"{cell_m:g} m is not a whole number of {resolution:g} m pixels", key=key)
+    if map_mode == "per-sample":
+        raise InputError("cells over the whole map need one shared map, not map mode per-sample", key=key)
 
 
 def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", seed: int = 0,
                    resolution: float = 0.5, window_m: float = 500.0, max_offset_m: float = 200.0,
                    query_m: float = QUERY_M, frames: int = 1, step_m: float = 5.0, map_mode: str = "auto",
-                   name: str | None = None, overwrite: bool = False,
+                   name: str | None = None, cell_m: float | None = None, overwrite: bool = False,
                    progress: Callable[[int], None] | None = None) -> BuildSummary:
     """Write a format-v1 dataset of ground-truth queries on a real vector map.
 
@@ -52,6 +65,9 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     frames : 1 = no history; K > 1 = K - 1 history frames ``step_m`` apart.
     map_mode : "auto" | "shared" | "per-sample" (see :class:`~.common.MapStore`).
     name : base name of the map files (default: the map file's stem).
+    cell_m : None for the paper's 500 m windows of 10 x 10 cells; metres for whole-map samples
+        (no window, the format's ``cell_m``): one shared map, grown to whole cells. The poses, queries and
+        history are those of the windowed dataset of the same seed.
     """
     from ..synth import OdometryNoise, corrupt, for_context, odometry_rel_poses
 
@@ -60,6 +76,7 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
         raise ValueError(f"frames must be a positive integer, got {frames!r}")
     lv = for_context(level)  # validates the name
+    check_cell_m(cell_m, resolution, map_mode)
     # refuse an impossible raster before anything is written (a re-run must not find a torn dataset)
     for size_m, what, layers, peak in ((window_m, "search window", len(CLASSES), 3.0),
                                        (query_m, "BEV query", len(CLASSES) + 1, 8.0)):
@@ -69,22 +86,30 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     out = Path(out)
     name = name or (Path(vmap.source).stem if vmap.source else "map")
     qframe = EgoFrame.square(query_m, resolution)
-    with DatasetWriter(out, classes=CLASSES, grid_cells=10, overwrite=overwrite) as w:
-        store = MapStore(w, vmap, name=name, resolution=resolution, window_m=window_m, mode=map_mode)
+    cells = dict(grid_cells=10) if cell_m is None else dict(cell_m=cell_m)
+    with DatasetWriter(out, classes=CLASSES, overwrite=overwrite, **cells) as w:
+        store = MapStore(w, vmap, name=name, resolution=resolution, window_m=window_m, mode=map_mode,
+                         cell_m=cell_m)
         sampler = RoadSampler(vmap, bounds=store.bounds, resolution=resolution)
-        atomic_write_text(out / "from_map.json", json.dumps({
+        record = {
             "generator": "bevclassic.builders.build_from_map", "map": vmap.source, "map_frame": vmap.frame,
             "map_bounds": list(store.bounds), "map_mode": store.mode, "seed": seed, "samples": samples,
             "level": lv.name, "resolution": resolution, "window_m": window_m, "max_offset_m": max_offset_m,
-            "query_m": query_m, "frames": frames, "step_m": step_m, "repairs": list(vmap.repairs)},
-            indent=2) + "\n")
+            "query_m": query_m, "frames": frames, "step_m": step_m, "repairs": list(vmap.repairs)}
+        if cell_m is not None:
+            record["cell_m"] = cell_m
+        atomic_write_text(out / "from_map.json", json.dumps(record, indent=2) + "\n")
         for i in range(samples):
             sid = f"{name}_{i:05d}"
             rng = sample_rng(seed, i, stream=_POSE)
             pose = sample_road_pose(sampler, rng)
-            window = perturbed_window(pose.xy, rng, map_bounds=store.bounds, window_m=window_m,
-                                      max_offset_m=max_offset_m, resolution=resolution)
-            map_rel, _ = store.map_for(sid, window)
+            if cell_m is None:  # drawn after the pose: a whole-map dataset has the same poses
+                window = perturbed_window(pose.xy, rng, map_bounds=store.bounds, window_m=window_m,
+                                          max_offset_m=max_offset_m, resolution=resolution)
+                map_rel, _ = store.map_for(sid, window)
+            else:
+                window = None
+                map_rel, _ = store.map_for(sid, store.bounds)
             crng = sample_rng(seed, i, stream=_CORRUPT)
             q = corrupt(store.query(pose, qframe), lv, crng)
             qrel, qvrel = w.write_query(sid, q, write_valid=True)

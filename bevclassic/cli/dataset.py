@@ -44,6 +44,10 @@ def add_arguments(p):
     f.add_argument("--map-mode", choices=("auto", "shared", "per-sample"), default="auto",
                    help="one shared map or a crop per sample (auto: shared when the map is small)")
     f.add_argument("--name", default=None, help="map/sample name prefix (default: the map file's stem)")
+    f.add_argument("--cell-m", type=float, default=None, metavar="M",
+                   help="search each sample's whole map in cells of M metres (no window; the map grown to whole "
+                        "cells; the same poses and queries as without it); default: the paper's 500 m window of "
+                        "10 x 10 cells")
 
     text = "an Argoverse 2 sensor log (poses, lidar sweeps, map window)"
     a = sub.add_parser("av2", help=text, description=text)
@@ -132,7 +136,13 @@ def run(args) -> int:
             from ..builders import build_from_map
             from ..vector import read_vector_map
 
-            if args.name is not None:  # before the map is read and rendered
+            from ..builders.from_map import check_cell_m
+
+            try:  # before the map is read and rendered
+                check_cell_m(args.cell_m, args.res, args.map_mode, key="--cell-m")
+            except InputError as e:
+                return failed(args, str(e), 2, command=_command(args))
+            if args.name is not None:
                 from ..dataset import inner_file_name
 
                 try:
@@ -148,7 +158,8 @@ def run(args) -> int:
             bar.total = args.samples
             s = build_from_map(vmap, args.out, samples=args.samples, level=args.level, seed=args.seed,
                                resolution=args.res, frames=args.frames, map_mode=args.map_mode,
-                               name=args.name, overwrite=args.overwrite, progress=bar.update)
+                               name=args.name, cell_m=args.cell_m, overwrite=args.overwrite,
+                               progress=bar.update)
         else:
             from ..builders import build_av2
 

@@ -1,0 +1,48 @@
+"""Session 23, probe23: a demanding user's findings, each with the test that failed before its fix."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bevclassic.builders import build_from_map
+from bevclassic.cli import main as cli_main
+from bevclassic.dataset import Dataset, validate_dataset
+from bevclassic.vector import VectorMap, make_area
+
+
+def _strip() -> VectorMap:
+    """A 610 m east-west road: its map (grown to the 500 m window) is 610 m x 500 m, no whole 50 m cells."""
+    feats = [make_area([(0, 240), (610, 240), (610, 260), (0, 260)], id="ew", cls="drivable_area"),
+             make_area([(300, 0), (312, 0), (312, 500), (300, 500)], id="ns", cls="drivable_area")]
+    return VectorMap(tuple(feats), source="strip.json")
+
+
+def test_from_map_whole_map_dataset_is_valid_with_the_windowed_poses_and_queries(tmp_path):
+    # the README's city-scale recipe (drop each window, "cell_m": 50) on a `dataset from-map` dataset: its
+    # shared map was cut to the vector map's extent (Helsinki: 1047 m x 1687 m), which no 50 m cells tile, so
+    # validate refused every sample ("edge 1687 m is not a whole multiple of cell_m 50 m")
+    vm = _strip()
+    build_from_map(vm, tmp_path / "win", samples=6, level="noisy", seed=3, frames=2)
+    build_from_map(vm, tmp_path / "whole", samples=6, level="noisy", seed=3, frames=2, cell_m=50)
+    ds, errors, _ = validate_dataset(tmp_path / "whole")
+    assert errors == []
+    assert ds.header.cell_m == 50 and all(s.window is None for s in ds)
+    x0, y0, x1, y1 = json.loads((tmp_path / "whole" / "maps" / "strip.json").read_text())["bounds"]
+    assert [v % 50 for v in (x0, y0, x1, y1)] == [0, 0, 0, 0] and x1 - x0 >= 610
+    win = Dataset(tmp_path / "win")
+    for a, b in zip(win, ds):  # the same protocol draw: a paired window-vs-whole-map comparison
+        assert a.pose == b.pose and a.history == b.history
+        qa, qb = win.load_query(a), ds.load_query(b)
+        assert (qa.layers == qb.layers).all() and (qa.valid == qb.valid).all()
+
+
+@pytest.mark.parametrize("extra, words", [(["--cell-m", "0.3"], "not a whole number of 0.5 m pixels"),
+                                          (["--cell-m", "50", "--map-mode", "per-sample"], "one shared map"),
+                                          (["--cell-m", "nan"], "positive number")])
+def test_from_map_cli_refuses_a_cell_edge_that_cannot_tile_before_reading_the_map(tmp_path, capsys, extra, words):
+    rc = cli_main(["dataset", "from-map", str(tmp_path / "not-read.json"), "--samples", "2",
+                   "--out", str(tmp_path / "d")] + extra)
+    err = capsys.readouterr().err
+    assert rc == 2 and "--cell-m" in err and words in err and "not-read" not in err
+    assert not (tmp_path / "d").exists()
