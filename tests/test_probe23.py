@@ -46,3 +46,22 @@ def test_from_map_cli_refuses_a_cell_edge_that_cannot_tile_before_reading_the_ma
     err = capsys.readouterr().err
     assert rc == 2 and "--cell-m" in err and words in err and "not-read" not in err
     assert not (tmp_path / "d").exists()
+
+
+def test_eval_compare_says_a_split_that_holds_no_sample(tmp_path, capsys):
+    # `eval-compare RUN --split night` of day-only runs printed a row of dashes (n 0) without a word, read as a
+    # run that failed the split
+    from bevclassic.cli import main
+
+    main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--seed", "3", "--level", "clean"])
+    assert main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "-q",
+                 "--set", "retriever.options.place_search_min_km2=-1"]) == 0
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    empty = [s for s in ("night", "rain") if metrics["splits"][s]["n"] == 0]
+    assert empty, metrics["splits"]
+    capsys.readouterr()
+    assert main(["eval-compare", str(tmp_path / "r"), "--split", empty[0]]) == 0
+    out, err = capsys.readouterr()
+    assert "| 0 |" in out and f"the {empty[0]} split of r holds no sample" in err
+    assert main(["eval-compare", str(tmp_path / "r"), "--split", "overall"]) == 0
+    assert "holds no sample" not in capsys.readouterr().err

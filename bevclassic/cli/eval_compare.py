@@ -64,6 +64,10 @@ def run(args) -> int:
     if whole:
         notes.append(f"CPU ms/query of {', '.join(whole)} is the run's overall mean, not the {args.split} split's "
                      f"(its metrics.json times the whole run only; eval it again to time each split)")
+    empty = [name for name, m, _ in rows if not m["splits"][args.split]["n"]]
+    if empty and args.split != "overall":  # a row of dashes read as a broken run, or as a split the run failed
+        notes.append(f"the {args.split} split of {', '.join(empty)} holds no sample (the samples' context): "
+                     f"{'its row is' if len(empty) == 1 else 'their rows are'} dashes")
     for text in notes:
         print(f"bevclassic eval-compare: note: {text}", file=sys.stderr)
     if args.out:
