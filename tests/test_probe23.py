@@ -65,3 +65,41 @@ def test_eval_compare_says_a_split_that_holds_no_sample(tmp_path, capsys):
     assert "| 0 |" in out and f"the {empty[0]} split of r holds no sample" in err
     assert main(["eval-compare", str(tmp_path / "r"), "--split", "overall"]) == 0
     assert "holds no sample" not in capsys.readouterr().err
+
+
+def _feature_collection(tmp_path, name, feats):
+    p = tmp_path / name
+    p.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    return p
+
+
+_ROAD = {"type": "Polygon", "coordinates": [[[0, 0], [600, 0], [600, 20], [0, 20], [0, 0]]]}
+
+
+def test_geojson_feature_without_its_class_property_says_what_a_cli_user_can_do(tmp_path, capsys):
+    # "no 'layer' property and no default class (pass default_class)": an API argument that `map info`,
+    # `map render` and `dataset from-map` lack, and not a word of the property the feature does have
+    p = _feature_collection(tmp_path, "roads.geojson",
+                            [{"type": "Feature", "geometry": _ROAD, "properties": {"class": "drivable_area"}}])
+    assert cli_main(["map", "info", str(p)]) == 1
+    err = capsys.readouterr().err
+    assert "features[0].properties" in err and "no 'layer' property" in err and "drivable_area" in err
+    assert "it has 'class'" in err and "roads_drivable_area.json" in err and "(pass default_class)" not in err
+
+
+def test_geojson_unlocated_feature_is_skipped_not_a_refused_file(tmp_path, capsys):
+    # RFC 7946 3.2: a Feature's geometry may be null (unlocated); one such row refused the whole map
+    from bevclassic.vector import read_vector_map
+
+    p = _feature_collection(tmp_path, "town.geojson",
+                            [{"type": "Feature", "geometry": None, "properties": {"layer": "walkway"}},
+                             {"type": "Feature", "geometry": _ROAD, "properties": {"layer": "drivable_area"}}])
+    vm = read_vector_map(p)
+    assert [f.cls for f in vm.features] == ["drivable_area"] and vm.bounds == (0.0, 0.0, 600.0, 20.0)
+    assert any("null geometry" in n for n in vm.notes)
+    assert cli_main(["map", "info", str(p)]) == 0
+    assert "skipped 1 feature(s) of 'null geometry" in capsys.readouterr().out
+    # a Feature without a geometry member is still malformed
+    q = _feature_collection(tmp_path, "bad.geojson", [{"type": "Feature", "properties": {"layer": "walkway"}}])
+    assert cli_main(["map", "info", str(q)]) == 1
+    assert "features[0].geometry" in capsys.readouterr().err

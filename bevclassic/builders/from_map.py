@@ -39,7 +39,8 @@ def check_cell_m(cell_m, resolution: float, map_mode: str = "auto", *, key: str 
     :class:`~bevclassic.errors.InputError` naming ``key``); None (windows) passes."""
     if cell_m is None:
         return
-    n_px = positive_finite(cell_m, what="the cell edge (metres)", key=key) / positive_finite(resolution, what="resolution")
+    edge = positive_finite(cell_m, what="the cell edge (metres)", key=key)
+    n_px = edge / positive_finite(resolution, what="resolution")
     if abs(n_px - round(n_px)) > 1e-9:
         raise InputError(f"{cell_m:g} m is not a whole number of {resolution:g} m pixels", key=key)
     if map_mode == "per-sample":

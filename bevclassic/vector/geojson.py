@@ -101,6 +101,10 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
     skipped: dict[str, int] = {}
     drawn = []
     for key, feat, gkey in items:  # gkey: where the feature's geometry is in the file ("" for a bare one)
+        if isinstance(feat, Mapping) and "geometry" in feat and feat["geometry"] is None:
+            # RFC 7946 3.2: an unlocated feature (QGIS writes one for a row without a shape); it refused the file
+            skipped["null geometry (unlocated)"] = skipped.get("null geometry (unlocated)", 0) + 1
+            continue
         if not isinstance(feat, Mapping) or not isinstance(feat.get("geometry"), Mapping):
             raise InputError("a Feature needs a geometry object", file=path, key=_at(gkey, "") or "geometry")
         props = feat.get("properties") or {}
@@ -114,8 +118,12 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
         cls = cmap.get(raw) if raw is not None else default_class
         if cls is None:
             if raw is None:
-                raise InputError(f"no {class_property!r} property and no default class "
-                                 "(pass default_class)", file=path, key=f"{key}.properties")
+                # "pass default_class" named an API argument the CLI (map info / render, dataset from-map) lacks
+                has = f"; it has {', '.join(repr(str(k)) for k in list(props)[:4])}" if props else ""
+                raise InputError(f"no {class_property!r} property naming the feature's class ({', '.join(CLASSES)}, "
+                                 f"or an alias such as crosswalk or sidewalk){has}; a file whose name holds one "
+                                 f"class (e.g. {path.stem}_drivable_area.json) gives that class to every feature "
+                                 "without it (read_geojson's default_class)", file=path, key=f"{key}.properties")
             skipped[str(raw)] = skipped.get(str(raw), 0) + 1
             continue
         gtype = feat["geometry"].get("type")
