@@ -103,3 +103,19 @@ def test_geojson_unlocated_feature_is_skipped_not_a_refused_file(tmp_path, capsy
     q = _feature_collection(tmp_path, "bad.geojson", [{"type": "Feature", "properties": {"layer": "walkway"}}])
     assert cli_main(["map", "info", str(q)]) == 1
     assert "features[0].geometry" in capsys.readouterr().err
+
+
+def test_localize_of_a_sample_without_a_pose_says_so_not_truth_cell_none(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--level", "clean"])
+    rows = (tmp_path / "d" / "samples.jsonl").read_text().splitlines()
+    row = json.loads(rows[0])
+    sid = row["id"]
+    row.pop("pose")
+    (tmp_path / "d" / "samples.jsonl").write_text(json.dumps(row) + "\n")
+    capsys.readouterr()
+    assert main(["localize", str(tmp_path / "d"), "--id", sid, "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "None" not in out and "the sample has no true pose" in out
+    assert json.loads((tmp_path / "b" / "bundle.json").read_text())["true_cell"] is None

@@ -87,7 +87,11 @@ def run(args) -> int:
         fewer = (" (fewer than asked: the sample's history is shorter, a history frame cannot reach the query, or "
                  "the BEV is built from sensors, which fuse their own sweeps)" if b["frames_used"] < want else "")
         print(f"  frames    {b['frames_used']} of {want} fused{fewer}")
-    print(f"  top-1 cell {b['cell']} (truth cell {b['true_cell']})")
+    # "(truth cell None)" for a sample without a pose, or with its truth outside the window: None read as a defect
+    truth_cell = (f"truth cell {b['true_cell']}" if b["true_cell"] is not None else
+                  "the truth is outside the window" if b["truth"] else
+                  "the sample has no true pose: no error or verdict")
+    print(f"  top-1 cell {b['cell']} ({truth_cell})")
     if b.get("window_search"):  # where the search met and lost the truth (bevclassic.diagnosis)
         print(f"  verdict   {b['window_search']['message']}")
     if b.get("place_search"):
