@@ -96,7 +96,8 @@ def run(args) -> int:
     print(f"maps      {summary['maps']}")
     print(f"classes   {', '.join(summary['classes'])}")
     if summary["cell_m"] is not None:
-        print(f"grid      cells of {summary['cell_m']:g} m (cell_m: as many rows and columns as each window holds)")
+        print(f"grid      cells of {summary['cell_m']:g} m (cell_m: as many rows and columns as each window "
+              "holds, or the whole map a sample without a window searches)")
     else:
         print(f"grid      {summary['grid_cells']} x {summary['grid_cells']} cells")
     print("optional  " + ", ".join(f"{k} {v}/{n}" for k, v in opt.items()))
