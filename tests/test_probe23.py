@@ -119,3 +119,11 @@ def test_localize_of_a_sample_without_a_pose_says_so_not_truth_cell_none(tmp_pat
     out = capsys.readouterr().out
     assert "None" not in out and "the sample has no true pose" in out
     assert json.loads((tmp_path / "b" / "bundle.json").read_text())["true_cell"] is None
+
+
+def test_validate_summary_of_a_whole_map_dataset_does_not_speak_of_its_windows(tmp_path, capsys):
+    build_from_map(_strip(), tmp_path / "whole", samples=2, seed=3, cell_m=50)
+    capsys.readouterr()
+    assert cli_main(["validate", str(tmp_path / "whole")]) == 0
+    grid = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("grid"))
+    assert "cells of 50 m" in grid and "whole map a sample without a window searches" in grid
