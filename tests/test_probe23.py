@@ -127,3 +127,16 @@ def test_validate_summary_of_a_whole_map_dataset_does_not_speak_of_its_windows(t
     assert cli_main(["validate", str(tmp_path / "whole")]) == 0
     grid = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("grid"))
     assert "cells of 50 m" in grid and "whole map a sample without a window searches" in grid
+
+
+def test_localize_with_a_segmenter_the_sample_cannot_feed_names_file_line_and_key(tmp_path, capsys):
+    # `localize DATASET --id ID --preset lidar` of a sample without sensors: "error: key 'sensors.lidar': the
+    # 'lidar' segmenter needs sensors.lidar (a path)", naming no file, line or sample; eval named all three
+    from bevclassic.cli import main
+
+    main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--seed", "3", "--level", "clean"])
+    sid = json.loads((tmp_path / "d" / "samples.jsonl").read_text().splitlines()[1])["id"]
+    capsys.readouterr()
+    assert main(["localize", str(tmp_path / "d"), "--id", sid, "--out", str(tmp_path / "b"), "--preset", "lidar"]) == 1
+    err = capsys.readouterr().err
+    assert "samples.jsonl:2, key 'sensors'" in err and repr(sid) in err and "nothing was localized" in err

@@ -38,9 +38,16 @@ def run(args) -> int:
         return failed(args, str(e), 2)
     ds = Dataset(args.dataset, allow_outside=args.allow_outside_paths)
     try:
-        ds[args.sample_id]
+        sample = ds[args.sample_id]
     except KeyError as e:
         return failed(args, str(e.args[0]), 1)
+    from ..errors import DatasetError
+    from ..evaluation import _preflight
+
+    try:  # eval's check, which names the file, line and key ("key 'sensors.lidar': ..." named neither)
+        _preflight(ds, [sample], config, outcome="nothing was localized", retriever=loc.retriever)
+    except DatasetError as e:
+        return failed(args, str(e), 1)
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
     from ..integrity import uncalibrated_reason
