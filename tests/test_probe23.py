@@ -140,3 +140,21 @@ def test_localize_with_a_segmenter_the_sample_cannot_feed_names_file_line_and_ke
     assert main(["localize", str(tmp_path / "d"), "--id", sid, "--out", str(tmp_path / "b"), "--preset", "lidar"]) == 1
     err = capsys.readouterr().err
     assert "samples.jsonl:2, key 'sensors'" in err and repr(sid) in err and "nothing was localized" in err
+
+
+def test_readme_states_the_place_search_default_the_code_has():
+    # the README said "from 4 km2 that is the place search" and "(default from 4 km2)", and that the exhaustive
+    # search was the default up to there: the default is 1 km2 since session 20 (a 1.8 km2 Helsinki whole map is
+    # place-searched)
+    import re
+    from pathlib import Path
+
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    default = PyramidRetriever.Config().place_search_min_km2
+    stated = [float(v) for v in re.findall(r"from (\d+(?:\.\d+)?) km2 \(`place_search_min_km2`\)|default from "
+                                            r"(\d+(?:\.\d+)?) km2|place_search_min_km2` \(default (\d+(?:\.\d+)?)\)",
+                                            text) for v in v if v]
+    assert len(stated) >= 3 and set(stated) == {default}, stated
+    assert "the default there, the exhaustive" not in text
