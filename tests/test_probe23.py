@@ -158,3 +158,21 @@ def test_readme_states_the_place_search_default_the_code_has():
                                             text) for v in v if v]
     assert len(stated) >= 3 and set(stated) == {default}, stated
     assert "the default there, the exhaustive" not in text
+
+
+def test_readme_states_the_corridor_numbers_of_fast_the_aligner_has():
+    # "turned round also 4 m either side" beside a corridor_turn_across_m of 6 m (8d65914)
+    import re
+    from pathlib import Path
+
+    from bevclassic.alignment.correlation import CorrelationAligner
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    c = CorrelationAligner.Config()
+    para = text[text.index("`fast` aligns on the top cell"):]
+    para = para[:para.index("\n\n")]
+    assert f"more than `seed_margin` {c.seed_margin:g}" in para
+    assert f"at 0.5 m, {c.corridor_reach_m:g} m either way" in para
+    across = re.search(r"turned round also (\d+(?:\.\d+)?) m either side", para)
+    assert across and float(across.group(1)) == c.corridor_turn_across_m
+    assert f"scoring {c.corridor_margin:g} higher" in para
