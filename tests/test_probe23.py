@@ -176,3 +176,19 @@ def test_readme_states_the_corridor_numbers_of_fast_the_aligner_has():
     across = re.search(r"turned round also (\d+(?:\.\d+)?) m either side", para)
     assert across and float(across.group(1)) == c.corridor_turn_across_m
     assert f"scoring {c.corridor_margin:g} higher" in para
+
+
+def test_readme_pipeline_names_every_builtin_stage():
+    # the README's pipeline listed the aligners correlation, ecc, orb, sift (not akaze, which `plugins` lists)
+    # and the segmenters without auto, the default preset's
+    from pathlib import Path
+
+    from bevclassic.registry import available, get
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    section = text[text.index("## The pipeline"):text.index("## Conventions")]
+    for kind, bullet in (("segmenter", "**segment**"), ("retriever", "**retrieve**"), ("aligner", "**align**")):
+        part = section[section.index(bullet):]
+        part = part[:part.index("\n- ") if "\n- " in part else part.index("\n\n")]
+        missing = [n for n in available(kind) if get(kind, n).source == "builtin" and f"`{n}`" not in part]
+        assert not missing, (kind, missing)
