@@ -192,3 +192,18 @@ def test_readme_pipeline_names_every_builtin_stage():
         part = part[:part.index("\n- ") if "\n- " in part else part.index("\n\n")]
         missing = [n for n in available(kind) if get(kind, n).source == "builtin" and f"`{n}`" not in part]
         assert not missing, (kind, missing)
+
+
+def test_nuscenes_history_with_no_gt_query_is_refused_not_dropped(tmp_path, capsys):
+    # `dataset nuscenes --no-gt-query --history 2` wrote samples without history, without a word: the history
+    # frames are ground-truth query rasters, which --no-gt-query turns off
+    from tests.test_builders import write_nuscenes_fixture
+
+    write_nuscenes_fixture(tmp_path / "nus")
+    base = ["dataset", "nuscenes", "--dataroot", str(tmp_path / "nus"), "--split", "val"]
+    assert cli_main(base + ["--no-gt-query", "--history", "2", "--out", str(tmp_path / "a")]) == 2
+    assert "--history 2" in capsys.readouterr().err and not (tmp_path / "a").exists()
+    assert cli_main(base + ["--no-gt-query", "--out", str(tmp_path / "b")]) == 0  # the default: no history asked
+    assert all(not s.history and s.query is None for s in Dataset(tmp_path / "b"))
+    assert cli_main(base + ["--out", str(tmp_path / "c")]) == 0  # with queries the default is still 2 frames
+    assert max(len(s.history) for s in Dataset(tmp_path / "c")) == 2

@@ -13,8 +13,9 @@ map in the same city frame). Per sweep:
 * sensors: the sweep, linked as ``lidar_format: "feather"`` (columns x, y, z,
   intensity, ...), or with ``lidar="derived"`` the ``derived/<timestamp>.npz`` arrays
   (``lidar_format: "npz"``, key ``xyz``); ``T_ego_lidar`` is the identity;
-* query: the ground-truth BEV raster from the map at the truth; history: the previous
-  sweeps of the log with their exact relative poses.
+* query: the ground-truth BEV raster from the map at the truth; history: ground-truth query rasters at
+  the previous sweeps' poses, with their exact relative poses (the sweeps themselves are not listed as
+  ``sensors.lidar_history``).
 """
 from __future__ import annotations
 
@@ -110,7 +111,7 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
     logdir : the log folder.
     out : dataset folder.
     lidar : "feather" (the raw sweep) or "derived" (``derived/<ts>.npz``).
-    history : previous sweeps per sample (with ground-truth queries).
+    history : ground-truth query frames at the previous sweeps' poses, per sample.
     copy_sensors : copy instead of symlink.
     """
     logdir, out = Path(logdir), Path(out)

@@ -25,7 +25,9 @@ def add_arguments(p):
     n.add_argument("--version", default="v1.0-trainval", help="tables version (default v1.0-trainval)")
     n.add_argument("--split", default="val", help="val, train, mini_val, mini_train or all (default val)")
     n.add_argument("--scenes", nargs="+", default=None, help="explicit scene names instead of the split")
-    n.add_argument("--history", type=non_negative_int, default=2, help="previous keyframes per sample (default 2)")
+    n.add_argument("--history", type=non_negative_int, default=None,
+                   help="ground-truth query frames at the previous keyframes of the scene, per sample (default 2; "
+                        "the history of the ground-truth query, so none with --no-gt-query)")
     n.add_argument("--no-gt-query", action="store_true", help="reference sensors only, no ground-truth query")
     n.add_argument("--no-cameras", action="store_true", help="do not reference the six cameras")
     n.add_argument("--map-mode", choices=("per-sample", "shared"), default="per-sample",
@@ -54,7 +56,9 @@ def add_arguments(p):
     a.add_argument("logdir", type=path, help="log folder (city_SE3_egovehicle.feather, sensors/lidar/, map/)")
     a.add_argument("--lidar", choices=("feather", "derived"), default="feather",
                    help="reference the raw feather sweeps or derived/<ts>.npz (default feather)")
-    a.add_argument("--history", type=non_negative_int, default=1, help="previous sweeps per sample (default 1)")
+    a.add_argument("--history", type=non_negative_int, default=1,
+                   help="ground-truth query frames at the previous sweeps' poses, per sample (default 1; the sweeps "
+                        "themselves are not listed as sensors.lidar_history)")
 
     for sp in (n, f, a):
         sp.add_argument("--out", type=path, required=True, help="output dataset folder")
@@ -122,6 +126,11 @@ def run(args) -> int:
         DatasetWriter.check_target(args.out, overwrite=args.overwrite)
     except (FileExistsError, InputError) as e:
         return failed(args, str(e), 1, command=_command(args))
+    if args.dataset_command == "nuscenes":
+        if args.history is not None and args.history > 0 and args.no_gt_query:  # it wrote no history, silently
+            return failed(args, f"--history {args.history}: history frames are ground-truth queries, and "
+                          "--no-gt-query writes none", 2, command=_command(args))
+        args.history = 2 if args.history is None else args.history
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
         if args.dataset_command == "nuscenes":
