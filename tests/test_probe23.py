@@ -207,3 +207,12 @@ def test_nuscenes_history_with_no_gt_query_is_refused_not_dropped(tmp_path, caps
     assert all(not s.history and s.query is None for s in Dataset(tmp_path / "b"))
     assert cli_main(base + ["--out", str(tmp_path / "c")]) == 0  # with queries the default is still 2 frames
     assert max(len(s.history) for s in Dataset(tmp_path / "c")) == 2
+
+
+def test_a_builder_or_reader_error_names_the_subcommand_as_the_command_own_errors_do(tmp_path, capsys):
+    # "bevclassic dataset: error: ... tables folder not found" beside "bevclassic dataset nuscenes: error: ..." of
+    # the same command; "bevclassic map: error:" of `map info`
+    assert cli_main(["dataset", "nuscenes", "--dataroot", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 1
+    assert capsys.readouterr().err.startswith("bevclassic dataset nuscenes: error: ")
+    assert cli_main(["map", "info", str(tmp_path / "none.geojson")]) == 1
+    assert capsys.readouterr().err.startswith("bevclassic map info: error: ")

@@ -228,8 +228,13 @@ def print_json(obj, **dumps) -> None:
 def failed(args, message: str, code: int, *, command: str | None = None) -> int:
     """Say a command's failure on stderr and, for ``--json``, as the one JSON object on stdout
     (``{"error": ..., "exit_code": ...}``: a script reading stdout gets an object either way). ``command``:
-    the name the message starts with when it is more than ``args.command`` (a subcommand: "dataset from-map")."""
-    print(f"bevclassic {command or args.command}: error: {message}", file=sys.stderr)
+    the name the message starts with; default the command with its subcommand ("dataset from-map", "map info":
+    a builder's or reader's error said "bevclassic dataset: error:" where the command's own said "dataset
+    nuscenes")."""
+    if command is None:
+        sub = getattr(args, f"{args.command}_command", None)
+        command = f"{args.command} {sub}" if isinstance(sub, str) else args.command
+    print(f"bevclassic {command}: error: {message}", file=sys.stderr)
     if getattr(args, "json", False) and args.command == "validate":  # its report's own shape: one object either way
         print_json({"valid": False, "errors": [message], "warnings": [], "exit_code": code}, indent=2)
     elif getattr(args, "json", False):

@@ -96,11 +96,6 @@ def _name_too_long(args) -> str | None:
             f"{limit} bytes a file name may have in {folder}; give a shorter --name")
 
 
-def _command(args) -> str:
-    """The name a failure of this command starts with: its subcommand's ("dataset from-map")."""
-    return f"{args.command} {args.dataset_command}"
-
-
 def run(args) -> int:
     from tqdm import tqdm
 
@@ -115,7 +110,7 @@ def run(args) -> int:
         EgoFrame.square(QUERY_M, args.res)
     except ValueError:
         return failed(args, f"--res {args.res:g}: the {QUERY_M:g} m BEV query is not a whole number of "
-                      f"{args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", 2, command=_command(args))
+                      f"{args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", 2)
     from ..dataset import DatasetWriter
 
     from .._io import check_out_dir
@@ -125,11 +120,11 @@ def run(args) -> int:
         check_out_dir(args.out)
         DatasetWriter.check_target(args.out, overwrite=args.overwrite)
     except (FileExistsError, InputError) as e:
-        return failed(args, str(e), 1, command=_command(args))
+        return failed(args, str(e), 1)
     if args.dataset_command == "nuscenes":
         if args.history is not None and args.history > 0 and args.no_gt_query:  # it wrote no history, silently
             return failed(args, f"--history {args.history}: history frames are ground-truth queries, and "
-                          "--no-gt-query writes none", 2, command=_command(args))
+                          "--no-gt-query writes none", 2)
         args.history = 2 if args.history is None else args.history
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
@@ -150,17 +145,17 @@ def run(args) -> int:
             try:  # before the map is read and rendered
                 check_cell_m(args.cell_m, args.res, args.map_mode, key="--cell-m")
             except InputError as e:
-                return failed(args, str(e), 2, command=_command(args))
+                return failed(args, str(e), 2)
             if args.name is not None:
                 from ..dataset import inner_file_name
 
                 try:
                     inner_file_name(args.name, "--name")
                 except ValueError as e:
-                    return failed(args, str(e), 2, command=_command(args))
+                    return failed(args, str(e), 2)
             too_long = _name_too_long(args)
             if too_long:
-                return failed(args, too_long, 2, command=_command(args))
+                return failed(args, too_long, 2)
             vmap = read_vector_map(args.map, args.format)
             if vmap.repairs:
                 print(f"{len(vmap.repairs)} geometry repair(s) in {args.map} (see from_map.json)", file=sys.stderr)
