@@ -68,7 +68,9 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def error_cdf(path: Path, scores: Sequence[SampleScore]) -> Path:
+def error_cdf(path: Path, scores: Sequence[SampleScore]) -> Path | None:
+    if not scores:  # no sample with a true pose (field data): empty axes said "n=0" in three pictures
+        return None
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     n = len(scores)
@@ -91,7 +93,9 @@ def error_cdf(path: Path, scores: Sequence[SampleScore]) -> Path:
     return _save(fig, path)
 
 
-def error_histogram(path: Path, scores: Sequence[SampleScore]) -> Path:
+def error_histogram(path: Path, scores: Sequence[SampleScore]) -> Path | None:
+    if not scores:
+        return None
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     err = np.array([s.error_m for s in scores if math.isfinite(s.error_m) and s.error_m <= 5.0])
@@ -102,7 +106,9 @@ def error_histogram(path: Path, scores: Sequence[SampleScore]) -> Path:
     return _save(fig, path)
 
 
-def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> Path:
+def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> Path | None:
+    if not scores:
+        return None
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     off = np.array([s.offset_m for s in scores])

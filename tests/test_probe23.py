@@ -216,3 +216,20 @@ def test_a_builder_or_reader_error_names_the_subcommand_as_the_command_own_error
     assert capsys.readouterr().err.startswith("bevclassic dataset nuscenes: error: ")
     assert cli_main(["map", "info", str(tmp_path / "none.geojson")]) == 1
     assert capsys.readouterr().err.startswith("bevclassic map info: error: ")
+
+
+def test_eval_of_samples_without_a_true_pose_draws_no_empty_error_plots(tmp_path, capsys):
+    # field data without ground truth: error_cdf.png "(n=0)", error_hist.png and robustness.png were empty axes,
+    # listed in report.md as the run's pictures
+    from bevclassic.cli import main
+
+    main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--seed", "3", "--level", "clean"])
+    rows = [json.loads(x) for x in (tmp_path / "d" / "samples.jsonl").read_text().splitlines()]
+    for row in rows:
+        row.pop("pose")
+    (tmp_path / "d" / "samples.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "-q"]) == 0
+    for name in ("error_cdf.png", "error_hist.png", "robustness.png"):
+        assert not (tmp_path / "r" / name).exists(), name
+        assert name not in (tmp_path / "r" / "report.md").read_text()
+    assert len((tmp_path / "r" / "predictions.jsonl").read_text().splitlines()) == 2
