@@ -233,3 +233,20 @@ def test_eval_of_samples_without_a_true_pose_draws_no_empty_error_plots(tmp_path
         assert not (tmp_path / "r" / name).exists(), name
         assert name not in (tmp_path / "r" / "report.md").read_text()
     assert len((tmp_path / "r" / "predictions.jsonl").read_text().splitlines()) == 2
+
+
+def test_geojson_metres_note_spells_the_crs_member_a_cli_user_can_add(tmp_path, capsys):
+    # "a file in degrees needs a crs member or wgs84=True": wgs84= is an API argument; the note now spells the
+    # member, and a file given that member is read as degrees
+    p = _feature_collection(tmp_path, "m.geojson", [{"type": "Feature", "geometry": _ROAD,
+                                                     "properties": {"layer": "drivable_area"}}])
+    assert cli_main(["map", "info", str(p)]) == 0
+    note = next(x for x in capsys.readouterr().out.splitlines() if "read as metres" in x)
+    member = note[note.index('"crs": ') + len('"crs": '):note.index("}}") + 2]
+    lonlat = [[[24.94, 60.17], [24.95, 60.17], [24.95, 60.171], [24.94, 60.171], [24.94, 60.17]]]
+    q = tmp_path / "deg.geojson"
+    q.write_text(json.dumps({"type": "FeatureCollection", "crs": json.loads(member), "features": [
+        {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": lonlat},
+         "properties": {"layer": "drivable_area"}}]}))
+    assert cli_main(["map", "info", str(q)]) == 0
+    assert "crs EPSG:4326: coordinates read as longitude/latitude degrees" in capsys.readouterr().out

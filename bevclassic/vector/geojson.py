@@ -312,7 +312,9 @@ def _projector(d, items, path, wgs84):
     elif wgs84 is None:
         wgs84 = looks_like_lonlat(a)
         how = ("coordinates read as longitude/latitude degrees (all within +-180/+-90, spanning <= 5)" if wgs84
-               else "coordinates read as metres (a file in degrees needs a crs member or wgs84=True)")
+               # "or wgs84=True" named an argument of the API that the map commands lack: the member's spelling
+               else 'coordinates read as metres (a file in degrees needs a crs member, e.g. "crs": {"type": '
+                    '"name", "properties": {"name": "EPSG:4326"}}; from Python, read_geojson(..., wgs84=True))')
     else:
         how = "coordinates read as " + ("longitude/latitude degrees (wgs84=True)" if wgs84 else "metres (wgs84=False)")
     if not wgs84:
