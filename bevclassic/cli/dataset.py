@@ -25,7 +25,9 @@ def add_arguments(p):
     n.add_argument("--version", default="v1.0-trainval", help="tables version (default v1.0-trainval)")
     n.add_argument("--split", default="val", help="val, train, mini_val, mini_train or all (default val)")
     n.add_argument("--scenes", nargs="+", default=None, help="explicit scene names instead of the split")
-    n.add_argument("--history", type=non_negative_int, default=2, help="previous keyframes per sample (default 2)")
+    n.add_argument("--history", type=non_negative_int, default=None,
+                   help="ground-truth query frames at the previous keyframes of the scene, per sample (default 2; "
+                        "the history of the ground-truth query, so none with --no-gt-query)")
     n.add_argument("--no-gt-query", action="store_true", help="reference sensors only, no ground-truth query")
     n.add_argument("--no-cameras", action="store_true", help="do not reference the six cameras")
     n.add_argument("--map-mode", choices=("per-sample", "shared"), default="per-sample",
@@ -44,13 +46,19 @@ def add_arguments(p):
     f.add_argument("--map-mode", choices=("auto", "shared", "per-sample"), default="auto",
                    help="one shared map or a crop per sample (auto: shared when the map is small)")
     f.add_argument("--name", default=None, help="map/sample name prefix (default: the map file's stem)")
+    f.add_argument("--cell-m", type=float, default=None, metavar="M",
+                   help="search each sample's whole map in cells of M metres (no window; the map grown to whole "
+                        "cells; the same poses and queries as without it); default: the paper's 500 m window of "
+                        "10 x 10 cells")
 
     text = "an Argoverse 2 sensor log (poses, lidar sweeps, map window)"
     a = sub.add_parser("av2", help=text, description=text)
     a.add_argument("logdir", type=path, help="log folder (city_SE3_egovehicle.feather, sensors/lidar/, map/)")
     a.add_argument("--lidar", choices=("feather", "derived"), default="feather",
                    help="reference the raw feather sweeps or derived/<ts>.npz (default feather)")
-    a.add_argument("--history", type=non_negative_int, default=1, help="previous sweeps per sample (default 1)")
+    a.add_argument("--history", type=non_negative_int, default=1,
+                   help="ground-truth query frames at the previous sweeps' poses, per sample (default 1; the sweeps "
+                        "themselves are not listed as sensors.lidar_history)")
 
     for sp in (n, f, a):
         sp.add_argument("--out", type=path, required=True, help="output dataset folder")
@@ -88,11 +96,6 @@ def _name_too_long(args) -> str | None:
             f"{limit} bytes a file name may have in {folder}; give a shorter --name")
 
 
-def _command(args) -> str:
-    """The name a failure of this command starts with: its subcommand's ("dataset from-map")."""
-    return f"{args.command} {args.dataset_command}"
-
-
 def run(args) -> int:
     from tqdm import tqdm
 
@@ -107,7 +110,7 @@ def run(args) -> int:
         EgoFrame.square(QUERY_M, args.res)
     except ValueError:
         return failed(args, f"--res {args.res:g}: the {QUERY_M:g} m BEV query is not a whole number of "
-                      f"{args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", 2, command=_command(args))
+                      f"{args.res:g} m pixels (e.g. --res 0.5, 0.25, 0.2 or 1)", 2)
     from ..dataset import DatasetWriter
 
     from .._io import check_out_dir
@@ -117,7 +120,12 @@ def run(args) -> int:
         check_out_dir(args.out)
         DatasetWriter.check_target(args.out, overwrite=args.overwrite)
     except (FileExistsError, InputError) as e:
-        return failed(args, str(e), 1, command=_command(args))
+        return failed(args, str(e), 1)
+    if args.dataset_command == "nuscenes":
+        if args.history is not None and args.history > 0 and args.no_gt_query:  # it wrote no history, silently
+            return failed(args, f"--history {args.history}: history frames are ground-truth queries, and "
+                          "--no-gt-query writes none", 2)
+        args.history = 2 if args.history is None else args.history
     t0 = time.time()
     with tqdm(unit="sample", file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
         if args.dataset_command == "nuscenes":
@@ -132,23 +140,30 @@ def run(args) -> int:
             from ..builders import build_from_map
             from ..vector import read_vector_map
 
-            if args.name is not None:  # before the map is read and rendered
+            from ..builders.from_map import check_cell_m
+
+            try:  # before the map is read and rendered
+                check_cell_m(args.cell_m, args.res, args.map_mode, key="--cell-m")
+            except InputError as e:
+                return failed(args, str(e), 2)
+            if args.name is not None:
                 from ..dataset import inner_file_name
 
                 try:
                     inner_file_name(args.name, "--name")
                 except ValueError as e:
-                    return failed(args, str(e), 2, command=_command(args))
+                    return failed(args, str(e), 2)
             too_long = _name_too_long(args)
             if too_long:
-                return failed(args, too_long, 2, command=_command(args))
+                return failed(args, too_long, 2)
             vmap = read_vector_map(args.map, args.format)
             if vmap.repairs:
                 print(f"{len(vmap.repairs)} geometry repair(s) in {args.map} (see from_map.json)", file=sys.stderr)
             bar.total = args.samples
             s = build_from_map(vmap, args.out, samples=args.samples, level=args.level, seed=args.seed,
                                resolution=args.res, frames=args.frames, map_mode=args.map_mode,
-                               name=args.name, overwrite=args.overwrite, progress=bar.update)
+                               name=args.name, cell_m=args.cell_m, overwrite=args.overwrite,
+                               progress=bar.update)
         else:
             from ..builders import build_av2
 

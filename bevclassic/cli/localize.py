@@ -38,9 +38,16 @@ def run(args) -> int:
         return failed(args, str(e), 2)
     ds = Dataset(args.dataset, allow_outside=args.allow_outside_paths)
     try:
-        ds[args.sample_id]
+        sample = ds[args.sample_id]
     except KeyError as e:
         return failed(args, str(e.args[0]), 1)
+    from ..errors import DatasetError
+    from ..evaluation import _preflight
+
+    try:  # eval's check, which names the file, line and key ("key 'sensors.lidar': ..." named neither)
+        _preflight(ds, [sample], config, outcome="nothing was localized", retriever=loc.retriever)
+    except DatasetError as e:
+        return failed(args, str(e), 1)
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
     from ..integrity import uncalibrated_reason
@@ -87,7 +94,11 @@ def run(args) -> int:
         fewer = (" (fewer than asked: the sample's history is shorter, a history frame cannot reach the query, or "
                  "the BEV is built from sensors, which fuse their own sweeps)" if b["frames_used"] < want else "")
         print(f"  frames    {b['frames_used']} of {want} fused{fewer}")
-    print(f"  top-1 cell {b['cell']} (truth cell {b['true_cell']})")
+    # "(truth cell None)" for a sample without a pose, or with its truth outside the window: None read as a defect
+    truth_cell = (f"truth cell {b['true_cell']}" if b["true_cell"] is not None else
+                  "the truth is outside the window" if b["truth"] else
+                  "the sample has no true pose: no error or verdict")
+    print(f"  top-1 cell {b['cell']} ({truth_cell})")
     if b.get("window_search"):  # where the search met and lost the truth (bevclassic.diagnosis)
         print(f"  verdict   {b['window_search']['message']}")
     if b.get("place_search"):
