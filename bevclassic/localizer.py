@@ -317,6 +317,13 @@ class Localizer:
         """The retriever's per-window index (build once, reuse for every sample in it)."""
         return self.retriever.prepare(window, grid)
 
+    def _made_by(self, inputs: SensorInput) -> str:
+        """The segmenter that makes the BEV of a sample with these inputs (what ``auto`` chooses for it)."""
+        from .segmentation.auto import choose
+
+        name = self.config.segmenter.name
+        return (choose(inputs.query is not None, inputs.sensors) or name) if name == "auto" else name
+
     def _bev_from_sensors(self, query: bool, sensors) -> bool:
         """Whether the segmenter builds a sample's BEV (with or without a query raster) from its sensors."""
         from .segmentation.auto import builds_from_sensors
@@ -357,6 +364,8 @@ class Localizer:
             Earlier BEV frames with their pose relative to now, oldest first.
         """
         watch = Stopwatch("segment", "fuse", "prepare", "retrieve", "align")
+        # the segmenter that makes this sample's BEV (auto chooses per sample): its family's p_2m table
+        made_by = self._made_by(inputs)
         with watch("segment"):
             query = self.segmenter.segment(inputs)
         with watch("fuse"):
@@ -386,7 +395,7 @@ class Localizer:
                                         chosen, watch.times, fused, frames_used, latest=latest)
             # p_2m and hypotheses from the evidence (never the truth); see bevclassic.integrity
             with watch("integrity"):
-                result = integrity.assess(result, window, self.config)
+                result = integrity.assess(result, window, self.config, made_by)
             result = replace(result, accepted=self.decide(result))
             watch.times["total"] = watch.elapsed()
             return result

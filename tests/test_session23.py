@@ -66,3 +66,37 @@ def test_a_localizer_holds_one_map_index_whichever_path_built_it(tmp_path):
     assert second.pose == Localizer(resolve("fast")[1]).localize_sample(ds, t).pose
     back = loc.localize_map(inputs, m, ds.grid(s), history=history)
     assert back.pose == first.pose and back.timings["index"] > 0  # rebuilt: it was not kept beside
+
+
+def test_auto_takes_a_sensor_bev_s_p_2m_from_the_lidar_family_s_table(tmp_path):
+    """`fast` (segmenter auto) built a sample's BEV from its lidar and cameras, as `fusion` does, but read its p_2m
+    from the query rasters' table: the same pose got another p_2m than under `fusion` (probe23: 340 m off at 0.50
+    against 0.13). Now auto takes the table of the segmenter it chose; a query-raster sample keeps the fast one."""
+    import json
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.integrity import table_paths
+    from bevclassic.localizer import Localizer, LocalizerConfig
+    from bevclassic.presets import resolve
+    from bevclassic.evaluation import p2m_tables
+    from bevclassic.synth import write_dataset
+
+    root = tmp_path / "sens"
+    write_dataset(root, seed=5, samples=2, level="noisy", sensors=("lidar", "camera"))
+    lines = (root / "samples.jsonl").read_text().splitlines()
+    kept = []
+    for line in lines:
+        rec = json.loads(line)
+        for k in ("query", "query_valid", "history"):
+            rec.pop(k, None)
+        kept.append(json.dumps(rec))
+    (root / "samples.jsonl").write_text("\n".join(kept) + "\n")
+    ds = Dataset(root)
+    fast, fusion = Localizer(resolve("fast")[1]), Localizer(resolve("fusion")[1])
+    for s in ds.samples:
+        a, b = fast.localize_sample(ds, s), fusion.localize_sample(ds, s)
+        assert a.pose == b.pose and a.p_2m == b.p_2m, (s.id, a.p_2m, b.p_2m)
+    cfg = LocalizerConfig.from_mapping(resolve("fast")[1])
+    assert table_paths(cfg)[0].name == "fast.json" and table_paths(cfg, "fusion")[0].name == "lidar.json"
+    assert {"p_2m table fast.json", "p_2m table lidar.json"} <= set(p2m_tables(resolve("fast")[1]))
+    assert "p_2m table fast.json" not in p2m_tables(resolve("lidar")[1])

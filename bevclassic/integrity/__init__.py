@@ -62,10 +62,10 @@ from .features import (COARSE_RIVALS, FEATURES, HYPOTHESIS_GAP, LOCAL_RADIUS_M, 
 from .model import (MONOTONE, SLIDE_CAP_M, P2MModel, fit_model, isotonic_fit, logistic_fit, slide_cap,  # noqa: F401
                     slide_caps)
 from .tables import (CALIBRATION_DIR, WINDOW_KM2, AreaCorrection, _load, _load_area, estimates_p_2m,  # noqa: F401
-                     family_of, load_area_correction, load_model, search_scale, table_paths, uncalibrated_reason)
+                     families, family_of, load_area_correction, load_model, search_scale, table_paths, uncalibrated_reason)
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
-           "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "load_model", "fit_model",
+           "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "families", "load_model", "fit_model",
            "logistic_fit", "isotonic_fit", "best_pose", "slide_cap", "slide_caps", "CALIBRATION_DIR",
            "AreaCorrection", "load_area_correction", "search_scale", "WINDOW_KM2"]
 
@@ -103,13 +103,14 @@ def _coherent(answer: Pose2D, p_answer: float, hyps: list[tuple[Pose2D, float, f
     return p_answer, [Hypothesis(pose, float(p * f)) for (pose, _, _), p in zip(kept, ps)]
 
 
-def assess(result, window, config):
-    """``result`` with its ``p_2m`` and ``hypotheses`` filled (a new LocalizationResult).
+def assess(result, window, config, segmenter: str | None = None):
+    """``result`` with its ``p_2m`` and ``hypotheses`` filled (a new LocalizationResult), from the table of
+    the segmenter that made its BEV (``segmenter``; default the configuration's, see :func:`family_of`).
 
     Broken evidence (NaN score surface, an empty query) turns the result into a declined
     one with the reason and p_2m 0.
     """
-    model = load_model(config)
+    model = load_model(config, segmenter)
     if model is None:
         return result
     ev = evidence(result, window)
@@ -121,7 +122,7 @@ def assess(result, window, config):
     pose = best_pose(result)
     p_model = model.p_bounded(ev.features)
     p, hyps = _coherent(pose, p_model, [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
-    area = load_area_correction(config)
+    area = load_area_correction(config, segmenter)
     scale = search_scale(window) if area is not None else 0.0
     if scale > 0.0:
         # monotone and only lowering: hypotheses stay at most the answer, their sum shrinks

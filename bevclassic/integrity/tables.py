@@ -13,7 +13,7 @@ from ..config import load_config_json
 from ..errors import ConfigError
 from .model import P2MModel
 
-__all__ = ["CALIBRATION_DIR", "WINDOW_KM2", "family_of", "uncalibrated_reason", "estimates_p_2m", "table_paths",
+__all__ = ["CALIBRATION_DIR", "WINDOW_KM2", "family_of", "families", "uncalibrated_reason", "estimates_p_2m", "table_paths",
            "load_model", "search_scale", "AreaCorrection", "load_area_correction"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parents[1] / "calibration"
@@ -22,10 +22,17 @@ CALIBRATION_DIR = Path(__file__).resolve().parents[1] / "calibration"
 WINDOW_KM2 = 0.25
 
 # -- tables and the localizer's hook -------------------------------------------------------------
-def family_of(config) -> str:
+def family_of(config, segmenter: str | None = None) -> str:
     """Which fitted table a localizer configuration uses: ``lidar`` for the lidar and fusion
-    segmenters, ``fast`` for everything else (query rasters)."""
-    return "lidar" if config.segmenter.name in ("lidar", "fusion") else "fast"
+    segmenters, ``fast`` for everything else (query rasters). ``segmenter``: the one that made the
+    sample's BEV, where the configuration's (``auto``) chooses per sample; default the configuration's."""
+    return "lidar" if (segmenter or config.segmenter.name) in ("lidar", "fusion") else "fast"
+
+
+def families(config) -> tuple[str, ...]:
+    """The families whose tables a configuration may use: both for ``auto``, which builds a sample's BEV
+    from its query raster or from its sensors, else the one of :func:`family_of`."""
+    return ("fast", "lidar") if config.segmenter.name == "auto" else (family_of(config),)
 
 
 def uncalibrated_reason(config) -> str | None:
@@ -66,22 +73,23 @@ def estimates_p_2m(config) -> bool:
     return name != "none"
 
 
-def table_paths(config) -> tuple[Path | None, Path | None]:
-    """(the p_2m table, the area correction) files a localizer configuration uses: the family's
-    committed pair for ``auto``, the named table alone (used as it is) for a path, none for ``none``."""
+def table_paths(config, segmenter: str | None = None) -> tuple[Path | None, Path | None]:
+    """(the p_2m table, the area correction) files a localizer configuration uses (for a BEV made by
+    ``segmenter``, see :func:`family_of`): the family's committed pair for ``auto``, the named table alone
+    (used as it is) for a path, none for ``none``."""
     if not estimates_p_2m(config):
         return None, None
     name = config.calibration
     if name == "auto":
-        fam = family_of(config)
+        fam = family_of(config, segmenter)
         return CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"
     return Path(name), None
 
 
-def load_model(config) -> P2MModel | None:
-    """The table ``config.calibration`` names (None for ``none``); loaded once per path and file
-    version (its modification time and size)."""
-    path, _ = table_paths(config)
+def load_model(config, segmenter: str | None = None) -> P2MModel | None:
+    """The table ``config.calibration`` names (None for ``none``; ``segmenter`` as in :func:`table_paths`);
+    loaded once per path and file version (its modification time and size)."""
+    path, _ = table_paths(config, segmenter)
     return None if path is None else _load(str(path), _stamp(path))
 
 
@@ -130,8 +138,8 @@ def _load_area(path: str, stamp: tuple[int, int] | None = None) -> AreaCorrectio
     return AreaCorrection.from_dict(load_config_json(p), where=str(p))
 
 
-def load_area_correction(config) -> AreaCorrection | None:
+def load_area_correction(config, segmenter: str | None = None) -> AreaCorrection | None:
     """The family's area correction, beside its table (None for ``calibration=none`` or a
     table given by path, which is used as it is)."""
-    _, path = table_paths(config)
+    _, path = table_paths(config, segmenter)
     return None if path is None else _load_area(str(path), _stamp(path))
