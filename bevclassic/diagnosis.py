@@ -43,10 +43,12 @@ FOUND_M = 2.0
 BASIN_M, BASIN_DEG = 4.0, 10.0
 #: why a fine stage whose block held the truth ended more than FOUND_M off, in search order:
 #: ``reselect`` a lower-ranked cell replaced a top-cell alignment within FOUND_M; ``failed`` the
-#: top cell's alignment found no pose; ``seed_heading`` no heading the top candidate seeded the
-#: search with is near the true one; ``level0`` the truth's basin was not among the coarsest
-#: level's hypotheses; ``pruned`` it was, but no last-level state came within FOUND_M (dropped or
-#: slid at the finer levels); ``final_pick`` a last-level state within FOUND_M existed, another won
+#: top cell's alignment found no pose (or refused the one it found, for an aligner without level
+#: states); ``seed_heading`` no heading the top candidate seeded the search with is near the true
+#: one; ``level0`` the truth's basin was not among the coarsest level's hypotheses; ``pruned`` it
+#: was, but no last-level state came within FOUND_M (dropped or slid at the finer levels);
+#: ``final_pick`` a last-level state within FOUND_M existed, another won (for an aligner without
+#: level states: its pose there is off)
 FINE_LOSSES = ("reselect", "failed", "seed_heading", "level0", "pruned", "final_pick")
 #: a verdict's ``stage``, in the order a report lists them
 STAGES = ("found", "outside", "declined", "coarse", "fine")
@@ -108,6 +110,8 @@ def fine_loss(result, truth: Pose2D, aligner_config=None, aligned=None) -> str:
         last = [pose_errors(pose, truth) for pose, _, _ in level_states(debug)]
         if not any(e["err"] <= FOUND_M and e["yaw_err"] <= 3.0 for e in last):
             return "pruned"
+    elif not r0.alignment.ok:  # a feature aligner refused its pose: it found none it would give
+        return "failed"
     return "final_pick"
 
 
@@ -157,6 +161,10 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
     pose = result.pose
     if pose is None and result.chosen is not None:  # declined on confidence: the best pose found
         pose = result.aligned[result.chosen].alignment.pose
+    if pose is None and result.aligned and grid.contains(truth.xy):
+        # every alignment refused its pose (a feature aligner short of inliers): the truth's block's, if any
+        block = searched(result, grid.cell_of(truth.xy))
+        pose = block.alignment.pose if block is not None else None
     if pose is not None:
         e = pose_errors(pose, truth)
         out.update(error_m=e["err"], yaw_error_deg=e["yaw_err"], along_m=e["along"], across_m=e["across"],
@@ -204,12 +212,17 @@ def window_search_verdict(result, truth: Pose2D, grid: SearchGrid, *, aligner=No
     aligner_config = getattr(aligner, "config", None)
     loss = fine_loss(result, truth, aligner_config, block)
     out.update(stage="fine", loss=loss)
+    refused = block.alignment.reason if block is not None and not block.alignment.ok else ""
+    levels = block is not None and "level0_states" in (block.alignment.debug or {})
     text = {"reselect": "another candidate's pose was chosen over the truth's block's, which was right",
-            "failed": "the alignment of the truth's block found no pose",
+            "failed": "the alignment of the truth's block found no pose" + (f" it would give ({refused})"
+                                                                             if refused else ""),
             "seed_heading": "no heading the coarse stage seeded the fine stage with is near the true one",
             "level0": "the truth's basin was not among the coarsest level's hypotheses",
             "pruned": "the truth's basin was a coarse hypothesis, but the finer levels dropped it or slid it away",
-            "final_pick": "a last-level state at the truth existed, but another scored higher"}[loss]
+            "final_pick": ("a last-level state at the truth existed, but another scored higher" if levels else
+                           "its aligner's pose there is off, and it records no hypotheses that tell where it "
+                           "lost the truth")}[loss]
     msg = f"lost by the fine stage ({where}; the truth was in a block it searched): {text}"
     if query is not None and window is not None and aligner is not None:
         probe = truth_probe(block, truth, query, window, grid, aligner)

@@ -91,7 +91,7 @@ def _fake(level0, last, *, r0_pose, chosen_rank=0, seeds=(0.0,), cand_pose=None)
         cand = SimpleNamespace(pose=cand_pose or Pose2D(0.0, 0.0, seeds[0]), cell=(0, 0),
                                headings=tuple((s, 1.0) for s in seeds[1:]))
         debug = {"level0_states": level0, "level2_states": last} if level0 is not None else {}
-        return SimpleNamespace(rank=rank, candidate=cand, alignment=SimpleNamespace(pose=pose, debug=debug))
+        return SimpleNamespace(rank=rank, candidate=cand, alignment=SimpleNamespace(pose=pose, ok=True, debug=debug))
     items = [aligned(0, r0_pose)] + ([aligned(1, Pose2D(90.0, 0.0, 0.0))] if chosen_rank else [])
     return SimpleNamespace(aligned=tuple(items), chosen=chosen_rank)
 
@@ -165,7 +165,7 @@ def _result(aligned, chosen, *, ok, pose, cell_scores, best_cell):
 def _aligned(rank, cell, pose, states=None):
     debug = {} if states is None else {"level0_states": states, "level2_states": states}
     return SimpleNamespace(rank=rank, candidate=SimpleNamespace(cell=cell, pose=pose, headings=()),
-                           alignment=SimpleNamespace(pose=pose, debug=debug))
+                           alignment=SimpleNamespace(pose=pose, ok=True, debug=debug))
 
 
 def test_a_right_pose_the_localizer_declined_is_declined_not_found():
@@ -202,3 +202,28 @@ def test_with_top_k_the_block_of_any_aligned_candidate_counts_as_searched():
     r2 = _result([_aligned(0, (2, 2), far), near0], 1, ok=True, pose=off, cell_scores=scores, best_cell=(2, 2))
     cfg = SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
     assert fine_loss(r2, truth, cfg, r2.aligned[1]) == "pruned"  # level 0 had it (2 m), the last level slid
+
+
+def test_a_feature_aligner_s_refused_pose_is_declined_or_failed_not_a_final_pick(junction):
+    """SIFT found the truth (0.22 m off) and refused it for one inlier too few; the verdict said "another scored
+    higher" and eval counted it a final_pick loss (probe23). A refused pose at the truth is now "declined" naming
+    the refusal; a refused pose elsewhere is a "failed" fine-stage loss with the aligner's reason."""
+    from dataclasses import replace
+
+    from bevclassic.stages import Alignment
+
+    truth, window, grid, loc, query, result = junction
+    why = "5 RANSAC inliers (< min_inliers 6)"
+    a0 = result.aligned[0]
+
+    def refused(pose):
+        a = replace(a0, alignment=Alignment.failed(why, pose=pose))
+        return replace(result, ok=False, pose=None, reason=f"alignment: #0 {why}", aligned=(a,), chosen=None)
+
+    near = window_search_verdict(refused(Pose2D(truth.x + 0.22, truth.y, truth.yaw)), truth, grid)
+    assert near["stage"] == "declined" and near["error_m"] == pytest.approx(0.22)
+    assert why in near["message"] and "0.22 m off" in near["message"]
+    far = window_search_verdict(refused(Pose2D(truth.x + 30.0, truth.y, truth.yaw)), truth, grid)
+    assert far["stage"] == "fine" and far["loss"] == "failed" and why in far["message"], far
+    assert far["error_m"] == pytest.approx(30.0)
+    assert fine_loss(refused(Pose2D(truth.x + 30.0, truth.y, truth.yaw)), truth) == "failed"
