@@ -22,8 +22,10 @@ __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "wr
 
 DEFAULT_PRESET = "fast"
 
-# The fine stage of ``fast`` aligns the top cell only: re-selecting a lower-ranked cell by placement
-# NCC loses correct coarse answers more often than it wins them, and costs more (fine_notes.md).
+# The fine stage of ``fast`` aligns the top cell, and the next four only when the coarse margin is
+# small (a look-alike place the coarse stage cannot tell from the right one): one of those replaces
+# the top cell's answer when its placement NCC is clearly higher. Aligned always, or on a wider
+# margin, they lose correct answers about as often as they win them (fine_notes.md, sessions 4 and 23).
 # Inside the block the correlation aligner keeps the coarse pose's own basin unless another
 # hypothesis clearly wins (its ``seed_margin``).
 PRESETS: dict[str, dict] = {
@@ -32,7 +34,7 @@ PRESETS: dict[str, dict] = {
         "segmenter": {"name": "auto", "options": {}},
         "retriever": {"name": "pyramid", "options": {}},
         "aligner": {"name": "correlation", "options": {}},
-        "frames": 1, "top_k": 1,
+        "frames": 1, "top_k": 5, "top_k_margin": 0.035, "select": "ncc", "select_min_gain": 0.025,
     },
     "accurate": {
         "segmenter": {"name": "query", "options": {}},

@@ -125,12 +125,21 @@ def test_a_look_alike_twin_the_answer_took_is_a_coarse_loss_at_a_tie(junction):
 
     pose, window, grid, loc, query, result = junction
     twin, twins = with_twin(pose, window)
-    r = loc.localize(SensorInput({}, {}, query=render_query(twins, pose)), twins, grid)
+    one = Localizer(resolve("fast", {"top_k": 1})[1])  # the top cell's block only
+    r = one.localize(SensorInput({}, {}, query=render_query(twins, pose)), twins, grid)
     answer, other = (pose, twin) if r.pose.distance(pose) < r.pose.distance(twin) else (twin, pose)
     assert window_search_verdict(r, answer, grid)["stage"] == "found"
     v = window_search_verdict(r, other, grid)
     assert v["stage"] == "coarse" and v["true_cell_rank"] <= 3
     assert v["true_cell_score"] == pytest.approx(v["best_cell_score"], abs=0.05)
+    # fast aligns the next cells on so small a coarse margin: the twin's block was searched and found the
+    # twin, but the tie kept the top cell's answer
+    r = loc.localize(SensorInput({}, {}, query=render_query(twins, pose)), twins, grid)
+    assert len(r.aligned) > 1
+    answer, other = (pose, twin) if r.pose.distance(pose) < r.pose.distance(twin) else (twin, pose)
+    assert window_search_verdict(r, answer, grid)["stage"] == "found"
+    v = window_search_verdict(r, other, grid)
+    assert (v["stage"], v.get("loss")) == ("fine", "reselect"), v
 
 
 def test_tally_counts_stages_and_fine_losses_and_skips_samples_without_a_verdict():

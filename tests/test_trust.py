@@ -247,14 +247,19 @@ def twin_junction(junction):
     return pose, twin, twins, grid
 
 
-def test_far_look_alike_the_fine_stage_never_aligned_caps_p_2m(twin_junction):
-    """top_k 1 aligns one block; the coarse candidates' twin, scored like the answer, ties it."""
+def test_a_far_look_alike_caps_p_2m_whether_or_not_its_block_was_aligned(twin_junction):
+    """top_k 1 aligns one block; the coarse candidates' twin, scored like the answer, ties it. With fast's
+    top_k (the twin's block aligned as well, on a coarse margin this small) the tie holds the same way."""
     pose, twin, window, grid = twin_junction
     assert render_query(window, twin).layers.tobytes() == render_query(window, pose).layers.tobytes()
-    loc = Localizer(resolve("fast")[1])
-    assert loc.config.top_k == 1
-    r = loc.localize(SensorInput({}, {}, query=render_query(window, pose)), window, grid)
-    assert r.ok and len(r.aligned) == 1
+    for overrides, aligned in (({"top_k": 1}, 1), ({}, 2)):
+        loc = Localizer(resolve("fast", overrides)[1])
+        r = loc.localize(SensorInput({}, {}, query=render_query(window, pose)), window, grid)
+        assert r.ok and len(r.aligned) >= aligned and (len(r.aligned) == 1) == (aligned == 1)
+        _twin_caps(r, pose, twin, window)
+
+
+def _twin_caps(r, pose, twin, window):
     answer, other = (pose, twin) if r.pose.distance(pose) < r.pose.distance(twin) else (twin, pose)
     assert r.pose.distance(answer) < 1.0
     feats = integrity.evidence(r, window).features
