@@ -229,8 +229,37 @@ def grid_steps(value: float, origin: float, resolution: float, how: str) -> int:
     return int(_ROUNDING[how]((value - origin) / resolution))
 
 
+class _PixelGrid:
+    """Point -> pixel lookups shared by :class:`MapFrame` (world points) and :class:`EgoFrame` (ego
+    points): each frame gives ``to_pixel`` and ``shape``."""
+
+    def rowcol(self, xy) -> np.ndarray:
+        """Integer (row, col) (..., 2) of the pixel holding each point (..., 2)."""
+        uv = self.to_pixel(xy)
+        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
+
+    def flat_index(self, xy) -> tuple[np.ndarray, np.ndarray]:
+        """(flat pixel index ``row * W + col``, inside the canvas) of each point (..., 2); the index of
+        a point off the canvas is meaningless (mask it with ``inside``)."""
+        rc = self.rowcol(xy)
+        h, w = self.shape
+        r, c = rc[..., 0], rc[..., 1]
+        return r * w + c, (r >= 0) & (r < h) & (c >= 0) & (c < w)
+
+    def lookup(self, grid: np.ndarray, xy, fill=0) -> np.ndarray:
+        """``grid`` (H, W) on this frame at the pixel holding each point (..., 2) (nearest), ``fill``
+        off the canvas; the result has ``grid``'s dtype."""
+        grid = np.asarray(grid)
+        if grid.shape != self.shape:
+            raise ValueError(f"grid shape {grid.shape} != frame shape {self.shape}")
+        flat, inside = self.flat_index(xy)
+        out = np.full(inside.shape, fill, grid.dtype)
+        out[inside] = grid.reshape(-1)[flat[inside]]
+        return out
+
+
 @dataclass(frozen=True)
-class MapFrame:
+class MapFrame(_PixelGrid):
     """A north-up world canvas: world bounds plus resolution.
 
     Parameters
@@ -303,11 +332,6 @@ class MapFrame:
         x0, _, _, y1 = self.bounds
         return np.stack([x0 + uv[..., 0] * self.resolution, y1 - uv[..., 1] * self.resolution], -1)
 
-    def rowcol(self, xy) -> np.ndarray:
-        """Integer (row, col) of the pixel holding each world point (..., 2)."""
-        uv = self.to_pixel(xy)
-        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
-
     def pixel_center(self, row, col) -> np.ndarray:
         return self.to_world(np.stack([np.asarray(col) + 0.5, np.asarray(row) + 0.5], -1))
 
@@ -343,7 +367,7 @@ QUERY_M = 100.0
 
 
 @dataclass(frozen=True)
-class EgoFrame:
+class EgoFrame(_PixelGrid):
     """A forward-up, ego-centred canvas (the BEV query).
 
     Parameters
@@ -389,10 +413,6 @@ class EgoFrame:
         uv = np.asarray(uv, dtype=float)
         h, w = self.shape
         return np.stack([(h / 2 - uv[..., 1]) * self.resolution, (w / 2 - uv[..., 0]) * self.resolution], -1)
-
-    def rowcol(self, xy) -> np.ndarray:
-        uv = self.to_pixel(xy)
-        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
 
     def pixel_centers_ego(self) -> np.ndarray:
         """(H, W, 2) ego coordinates of every pixel centre."""

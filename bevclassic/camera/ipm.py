@@ -312,6 +312,7 @@ def shadow_mask(camera: Camera, frame: EgoFrame, heights: np.ndarray, *,
     heights = np.asarray(heights, np.float32)
     if heights.shape != (h, w):
         raise ValueError(f"heights shape {heights.shape} != frame shape {(h, w)}")
+    bottoms = None if bottoms is None else np.asarray(bottoms, np.float32)  # compared as float32, as heights
     c = camera.position
     hc = c[2] - config.ground_z_m
     ego = frame.pixel_centers_ego()
@@ -331,13 +332,8 @@ def shadow_mask(camera: Camera, frame: EgoFrame, heights: np.ndarray, *,
             continue
         t = s / dd[live]
         q = np.column_stack([c[0] + t * (px[live, 0] - c[0]), c[1] + t * (px[live, 1] - c[1])])
-        rc = frame.rowcol(q)
-        inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
-        top = np.zeros(len(q), np.float32)
-        top[inside] = heights[rc[inside, 0], rc[inside, 1]]
-        low = np.zeros(len(q), np.float32)
-        if bottoms is not None:
-            low[inside] = bottoms[rc[inside, 0], rc[inside, 1]]
+        top = frame.lookup(heights, q, 0.0)
+        low = frame.lookup(bottoms, q, 0.0) if bottoms is not None else np.zeros(len(q), np.float32)
         ray_h = hc * (1.0 - t)
         hit = (top > ray_h) & (low <= ray_h)
         idx = np.flatnonzero(live)

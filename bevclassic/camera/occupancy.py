@@ -81,12 +81,12 @@ def ground_occupancy(xyz_ego: np.ndarray, frame: EgoFrame, *, ground_z_m: float 
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points must be (N, >=3), got {pts.shape}")
     h, w = frame.shape
-    rc = frame.rowcol(pts[:, :2])
-    ok = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w) & np.all(np.isfinite(pts[:, :3]), 1)
+    flat, ok = frame.flat_index(pts[:, :2])
+    ok &= np.all(np.isfinite(pts[:, :3]), 1)
     if ego_box_m is not None:
         x0, y0, x1, y1 = ego_box_m
         ok &= ~((pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1))
-    idx = rc[ok, 0] * w + rc[ok, 1]
+    idx = flat[ok]
     z = pts[ok, 2] - ground_z_m
     below = z <= max_height_m
     raised = below & (z >= min_obstacle_m)

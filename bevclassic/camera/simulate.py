@@ -221,6 +221,7 @@ class _TownLookup:
     """
 
     def __init__(self, frame):
+        self.frame = frame
         self.x0, self.y1 = float(frame.bounds[0]), float(frame.bounds[3])
         self.inv_res = 1.0 / float(frame.resolution)
         self.H, self.W = frame.shape
@@ -237,11 +238,9 @@ class _TownLookup:
         return _remap_points(img, u, v, interpolation=cv2.INTER_LINEAR, border=cv2.BORDER_CONSTANT, fill=fill)
 
     def flat_index(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(flat index, inside) of the pixel holding each world point (nearest lookup)."""
-        c = np.floor((x - self.x0) * self.inv_res).astype(np.int64)
-        r = np.floor((self.y1 - y) * self.inv_res).astype(np.int64)
-        inside = (r >= 0) & (r < self.H) & (c >= 0) & (c < self.W)
-        return np.where(inside, r * self.W + c, 0), inside
+        """(flat index, inside) of the pixel holding each world point (nearest lookup; 0 off the canvas)."""
+        flat, inside = self.frame.flat_index(np.stack([x, y], -1))
+        return np.where(inside, flat, 0), inside
 
 
 def render_camera(town, pose: Pose2D, camera: Camera, *, night: bool = False, rain: bool = False,

@@ -1,19 +1,9 @@
-"""Points -> cells of the BEV canvas (the index shared by the lidar front end's steps)."""
+"""Per-point views of a cell mask (the points' cells come from ``EgoFrame.flat_index``)."""
 from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import EgoFrame
-
-__all__ = ["cell_index", "at_points"]
-
-
-def cell_index(frame: EgoFrame, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flat cell index (row * W + col) of every point and whether it lies on the canvas."""
-    rc = frame.rowcol(xy)
-    h, w = frame.shape
-    inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
-    return rc[:, 0] * w + rc[:, 1], inside
+__all__ = ["at_points"]
 
 
 def at_points(cell_mask: np.ndarray, flat: np.ndarray, sel: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ import numpy as np
 from ..config import option
 from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, BEVRaster
-from ._cells import at_points, cell_index
+from ._cells import at_points
 from .curbs import CurbConfig, curb_cells, link_curbs, ring_curb_points
 from .ground import GroundConfig, GroundModel, estimate_ground, fit_surface
 from .io import PointCloud
@@ -136,7 +136,7 @@ def _cell_stats(frame: EgoFrame, cloud: PointCloud, hgt: np.ndarray, ground: Gro
                 is_ground: np.ndarray, paint_score: np.ndarray) -> CellStats:
     H, W = frame.shape
     n = H * W
-    flat, inside = cell_index(frame, cloud.xyz[:, :2])
+    flat, inside = frame.flat_index(cloud.xyz[:, :2])
     f, hh = flat[inside], hgt[inside]
     count = np.bincount(f, minlength=n)
     mn = np.full(n, np.inf)
@@ -267,7 +267,7 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     hroad = level_ref.height_above(xyz)
 
     curb = curb_cells(frame, xyz, hgt, cfg.curbs)
-    flat, inside = cell_index(frame, xyz[:, :2])
+    flat, inside = frame.flat_index(xyz[:, :2])
     curb_pt = at_points(curb, flat, inside)
     ring_curb, rises_ccw, ring_key = ring_curb_points(cloud, hgt, cfg.curbs, tuple(origins[0, :2]))
     curb_pt |= ring_curb

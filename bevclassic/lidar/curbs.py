@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import EgoFrame
-from ._cells import cell_index
 from .ground import cell_percentile
 from .io import PointCloud
 
@@ -36,7 +35,7 @@ def curb_cells(frame: EgoFrame, xyz: np.ndarray, hgt: np.ndarray, cfg: CurbConfi
     """Cells holding a height step of a curb's size (inside the cell or towards a neighbour)."""
     H, W = frame.shape
     n = H * W
-    flat, inside = cell_index(frame, xyz[:, :2])
+    flat, inside = frame.flat_index(xyz[:, :2])
     low = inside & (hgt > -0.4) & (hgt < cfg.max_m + 0.1)
     # heights above the ground surface, so slopes and crests do not look like steps
     f, z = flat[low], hgt[low].astype(np.float64)

@@ -85,12 +85,9 @@ def _cell_centres_ego(frame: MapFrame) -> tuple[np.ndarray, np.ndarray]:
     return 0.0 - g[..., 1], g[..., 0]  # 0.0 - : no -0.0 at the centre row
 
 
-def _cells(frame: MapFrame, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(row, col) of the grid cell holding each ego point (N, 2), and whether it is on the grid."""
-    rc = frame.rowcol(_grid_xy(xy))
-    n = frame.shape[0]
-    ci, cj = rc[..., 0], rc[..., 1]
-    return ci, cj, (ci >= 0) & (ci < n) & (cj >= 0) & (cj < n)
+def _cells(frame: MapFrame, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(flat index, on the grid) of the grid cell holding each ego point (N, 2)."""
+    return frame.flat_index(_grid_xy(xy))
 
 
 @dataclass(frozen=True, eq=False)
@@ -292,10 +289,9 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
     origin = -cfg.extent_m
     n = grid_steps(cfg.extent_m, origin, cfg.cell_m, "nearest")
     frame = _grid_frame(origin, cfg.cell_m, n)
-    ci, cj, inside = _cells(frame, xyz[:, :2])
+    flat, inside = _cells(frame, xyz[:, :2])
     band = inside & (np.abs(resid) < cfg.band_m)
-    flat = ci[band] * n + cj[band]
-    low_res, count = cell_percentile(flat, resid[band], n * n, cfg.low_percentile)
+    low_res, count = cell_percentile(flat[band], resid[band], n * n, cfg.low_percentile)
     low_res = low_res.reshape(n, n)
     have = (count.reshape(n, n) >= 2) & np.isfinite(low_res)
     reachable = np.ones((n, n), bool)
@@ -313,7 +309,7 @@ def estimate_ground(xyz: np.ndarray, *, config: GroundConfig | None = None,
             keep = have & (low_res - surf < cfg.reject_m)
         surf = _fill_everywhere(vals, keep, cfg.smooth_cells * 2)
         # final pass: median of the ground returns of each cell (less biased than a low percentile)
-        gx = (ci[inside] * n + cj[inside])
+        gx = flat[inside]
         gres = resid[inside]
         is_ground = np.abs(gres - surf.reshape(-1)[gx]) < cfg.ground_tol_m
         med, gcount = cell_percentile(gx[is_ground], gres[is_ground], n * n, 50.0)
@@ -353,11 +349,11 @@ def fit_surface(xyz: np.ndarray, *, like: GroundModel, sigma_m: float = 3.0,
     """
     xyz = np.asarray(xyz, np.float64)
     n = like.height.shape[0]
-    ci, cj, ok = _cells(like.frame, xyz[:, :2])
+    flat, ok = _cells(like.frame, xyz[:, :2])
     # residuals to ``like`` (a smooth surface): what is extrapolated is the difference, so
     # far from the points the result falls back to ``like``; it must not follow curbs
     res = xyz[ok, 2] - like.height_at(xyz[ok, :2])
-    val, cnt = cell_percentile(ci[ok] * n + cj[ok], res, n * n, percentile)
+    val, cnt = cell_percentile(flat[ok], res, n * n, percentile)
     val = val.reshape(n, n)
     have = (cnt.reshape(n, n) >= 2) & np.isfinite(val)
     if not np.any(have):

@@ -270,12 +270,7 @@ def polar_labels(xyz: np.ndarray, hgt: np.ndarray, hroad: np.ndarray, is_curb_po
         rcen = (np.arange(nr) + 0.5) * cfg.range_step_m
         bx = origin_xy[0] + np.cos(ac)[:, None] * rcen[None, :]
         by = origin_xy[1] + np.sin(ac)[:, None] * rcen[None, :]
-        rcb = frame.rowcol(np.stack([bx, by], -1))
-        H, W = frame.shape
-        okb = (rcb[..., 0] >= 0) & (rcb[..., 0] < H) & (rcb[..., 1] >= 0) & (rcb[..., 1] < W)
-        on = np.zeros((na, nr), bool)
-        on[okb] = curb_cells[rcb[..., 0][okb], rcb[..., 1][okb]]
-        curbc = curbc + on
+        curbc = curbc + frame.lookup(np.asarray(curb_cells, bool), np.stack([bx, by], -1), False)
     # mean road-relative level of the ground-ish returns of every bin
     gsel = (hr > -0.3) & (hr < cfg.walkway_max_rise_m) & ~is_obst
     gcnt = count(gsel)

@@ -64,15 +64,6 @@ class SimLidarConfig:
         return cls(n_beams=64, min_elevation_deg=-24.9, max_elevation_deg=2.0, azimuth_step_deg=0.2)
 
 
-def _lookup(grid: np.ndarray, frame, xy: np.ndarray, fill: float) -> np.ndarray:
-    rc = frame.rowcol(xy)
-    h, w = grid.shape
-    ok = (rc[..., 0] >= 0) & (rc[..., 0] < h) & (rc[..., 1] >= 0) & (rc[..., 1] < w)
-    out = np.full(xy.shape[:-1], fill, grid.dtype)
-    out[ok] = grid[rc[..., 0][ok], rc[..., 1][ok]]
-    return out
-
-
 def simulate_sweep(town, pose: Pose2D, *, rain: bool = False, rng: np.random.Generator | None = None,
                    config: SimLidarConfig | None = None) -> PointCloud:
     """Simulate one lidar sweep of a vehicle at ``pose`` in ``town``.
@@ -99,7 +90,7 @@ def simulate_sweep(town, pose: Pose2D, *, rain: bool = False, rng: np.random.Gen
     frame = town.frame
     ground = np.asarray(town.ground_height, np.float32)
     obst = np.asarray(town.obstacle_height, np.float32)
-    g0 = float(_lookup(ground, frame, np.array([[pose.x, pose.y]]), 0.0)[0])
+    g0 = float(frame.lookup(ground, np.array([[pose.x, pose.y]]), 0.0)[0])
     zs = cfg.sensor_height_m  # sensor height above the ground under the vehicle (ego z = 0 there)
 
     elev = np.radians(np.linspace(cfg.min_elevation_deg, cfg.max_elevation_deg, cfg.n_beams))
@@ -110,8 +101,8 @@ def simulate_sweep(town, pose: Pose2D, *, rain: bool = False, rng: np.random.Gen
     wx = pose.x + ca[:, None] * ranges[None, :]
     wy = pose.y + sa[:, None] * ranges[None, :]
     wxy = np.stack([wx, wy], -1)
-    g = _lookup(ground, frame, wxy, np.nan) - g0  # (A, R) ground, relative to the ego ground
-    top = g + _lookup(obst, frame, wxy, 0.0)
+    g = frame.lookup(ground, wxy, np.nan) - g0  # (A, R) ground, relative to the ego ground
+    top = g + frame.lookup(obst, wxy, 0.0)
     gain = 1.0 + rng.uniform(-cfg.gain_spread, cfg.gain_spread, cfg.n_beams)
 
     pts, rings, hit_top = [], [], []
@@ -149,10 +140,10 @@ def simulate_sweep(town, pose: Pose2D, *, rain: bool = False, rng: np.random.Gen
 
     # surface material at each hit -> intensity
     world = pose.transform(xyz[:, :2])
-    paint = _lookup(np.asarray(town.paint, bool), frame, world, False)
+    paint = frame.lookup(np.asarray(town.paint, bool), world, False)
     cls = town.map.classes
-    walk = _lookup(town.map.layers[cls.index("walkway")], frame, world, False) if "walkway" in cls else 0
-    road = _lookup(town.map.layers[cls.index("drivable_area")], frame, world, False)
+    walk = frame.lookup(town.map.layers[cls.index("walkway")], world, False) if "walkway" in cls else 0
+    road = frame.lookup(town.map.layers[cls.index("drivable_area")], world, False)
     base = np.where(road, cfg.intensity_asphalt, np.where(walk, cfg.intensity_concrete, cfg.intensity_terrain))
     base = np.where(paint, cfg.intensity_paint, base)
     base = np.where(is_obst, cfg.intensity_obstacle, base)
