@@ -398,6 +398,13 @@ class EgoFrame(_PixelGrid):
         """(forward extent, lateral extent) in metres."""
         return (self.shape[0] * self.resolution, self.shape[1] * self.resolution)
 
+    def at(self, resolution: float) -> "EgoFrame":
+        """The same ego area at ``resolution``; ValueError when an extent is not a whole number of its
+        pixels (a 100 m query at 0.3 m/px would be 99.9 m or 100.2 m, a different area)."""
+        r = _check_res(resolution)
+        fh, fl = self.extent_m
+        return EgoFrame((_shape_of(fh, r, "forward"), _shape_of(fl, r, "lateral")), r)
+
     def pixel_from_ego(self) -> np.ndarray:
         """3x3 matrix: ego (x fwd, y left, 1) -> continuous pixel (u, v, 1)."""
         h, w = self.shape

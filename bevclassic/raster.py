@@ -190,10 +190,11 @@ class BEVRaster:
         return BEVRaster(out, tuple(classes), self.frame, self.valid)
 
     def resampled(self, resolution: float, shape: tuple[int, int] | None = None) -> "BEVRaster":
-        """The same ego area at another resolution (linear for layers, nearest for validity)."""
+        """The same ego area at another resolution (linear for layers, a half-covered pixel is valid),
+        or, with ``shape``, the ego-centred ``shape`` at ``resolution``. ValueError when ``shape`` is
+        not given and the extent is not a whole number of ``resolution`` pixels (see ``EgoFrame.at``)."""
         if shape is None:
-            fh, fl = self.frame.extent_m
-            shape = (int(round(fh / resolution)), int(round(fl / resolution)))
+            shape = self.frame.at(resolution).shape
         check_raster_size(shape, len(self.classes) + 1, 8.0, what=f"BEV query resampled to {resolution} m/px")
         dst = EgoFrame(shape, resolution)
         m = pixel_transform(dst.pixel_from_ego(), Pose2D.identity(), self.frame.pixel_from_ego())

@@ -47,3 +47,40 @@ def test_lookup_reads_the_grid_and_fills_off_canvas():
     assert out[0].tolist() == [0.0, 5.0] and np.isnan(out[1, 0]) and out[1, 1] == 3.0
     with pytest.raises(ValueError, match="grid shape"):
         f.lookup(np.zeros((3, 3)), xy)
+
+
+# --- 10: resampling a query keeps its extent or refuses ------------------------------------------
+
+def _query(size_m=100.0, res=0.5):
+    from bevclassic.raster import CLASSES, BEVRaster
+
+    frame = EgoFrame.square(size_m, res)
+    layers = np.zeros((len(CLASSES),) + frame.shape, np.float32)
+    layers[0, : frame.shape[0] // 2] = 1.0
+    return BEVRaster(layers, CLASSES, frame, np.ones(frame.shape, bool))
+
+
+def test_resampled_refuses_an_extent_that_is_no_whole_number_of_pixels():
+    q = _query()
+    # before: 333 x 333 px = 99.9 m without a word
+    with pytest.raises(ValueError, match="not a whole number of 0.3 m pixels"):
+        q.resampled(0.3)
+
+
+def test_resampled_keeps_the_extent_and_the_content():
+    q = _query()
+    r = q.resampled(1.0)
+    assert r.frame.shape == (100, 100) and r.frame.extent_m == q.frame.extent_m
+    assert r.layers[0, :50].min() == 1.0 and r.layers[0, 50:].max() == 0.0
+    # an explicit shape is the caller's choice: no refusal
+    assert q.resampled(0.3, (333, 333)).frame.shape == (333, 333)
+
+
+def test_ego_frame_at_round_trips_and_refuses():
+    f = EgoFrame((200, 120), 0.5)
+    g = f.at(2.0)
+    assert g.shape == (50, 30) and g.at(0.5) == f
+    with pytest.raises(ValueError, match="lateral extent 60.5 m"):
+        EgoFrame((200, 121), 0.5).at(1.0)
+    with pytest.raises(ValueError, match="resolution"):
+        f.at(0.0)

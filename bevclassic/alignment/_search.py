@@ -100,11 +100,8 @@ def query_at(query: BEVRaster, classes: tuple[str, ...], resolution: float
     valid : (h, w) float32, the valid fraction of each coarse pixel.
     frame : EgoFrame of the same metric extent at ``resolution``.
     """
-    fh, fl = query.frame.extent_m
-    shape = (int(round(fh / resolution)), int(round(fl / resolution)))
-    if abs(shape[0] * resolution - fh) > 1e-6 or abs(shape[1] * resolution - fl) > 1e-6:
-        raise ValueError(f"query extent {fh} x {fl} m is not a whole number of {resolution} m pixels")
-    frame = EgoFrame(shape, resolution)
+    frame = query.frame.at(resolution)  # ValueError: the extent is not whole pixels of ``resolution``
+    shape = frame.shape
     v = query.valid.astype(np.float32)
     src = query.layers[[query.classes.index(c) for c in classes]]
     lv = area_resize(src * v[None], shape)

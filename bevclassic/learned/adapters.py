@@ -152,7 +152,9 @@ class LearnedMatcherAligner:
             return Alignment.failed("query has no valid pixels")
         res = window.resolution
         if abs(query.resolution - res) > 1e-9:
-            query = query.resampled(res)
+            # the map's pixels, nearest to the query's extent: features need no exact extent
+            fh, fl = query.frame.extent_m
+            query = query.resampled(res, (int(round(fh / res)), int(round(fl / res))))
         classes = [c for c in window.classes if c in query.classes]
         q = query.with_classes(classes)
         block = grid.block_bounds(*candidate.cell)
