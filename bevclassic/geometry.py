@@ -13,8 +13,10 @@ Conventions (``docs`` of the dataset format, version 1):
   points to row 0 and ego +y (left) to column 0: ``u = W/2 - y / res``,
   ``v = H/2 - x / res``.
 
-OpenCV puts integer coordinates on pixel *centres*; :func:`warp_layers` is the only
-place that converts between the two conventions.
+OpenCV puts integer coordinates on pixel *centres*: :data:`CV_FROM_CONTINUOUS` converts a
+pixel transform (:func:`warp_layers`, :func:`rotated_stack`), :func:`cv_from_continuous` points
+(and the frames' ``to_cv`` / ``cv_fixed`` world or ego points, for drawing); no other code
+subtracts the half pixel.
 """
 from __future__ import annotations
 
@@ -29,12 +31,17 @@ from .errors import InputError
 
 __all__ = [
     "Pose2D", "MapFrame", "EgoFrame", "wrap_angle", "angle_diff", "warp_layers",
-    "pixel_transform", "CV_FROM_CONTINUOUS", "grid_steps", "SNAP_EPS", "rotated_stack",
+    "pixel_transform", "CV_FROM_CONTINUOUS", "cv_from_continuous", "grid_steps", "SNAP_EPS", "rotated_stack",
     "rigid_transform_problem", "intrinsics_problem", "QUERY_M",
 ]
 
 # continuous (corner) pixel coordinates -> OpenCV (centre) pixel coordinates
 CV_FROM_CONTINUOUS = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+
+
+def cv_from_continuous(uv) -> np.ndarray:
+    """Continuous pixel points (u, v) (..., 2) -> OpenCV's (integers on pixel centres), float."""
+    return np.asarray(uv, dtype=float) - 0.5
 
 
 #: the farthest a sensor sits from the ego origin, m (a vehicle is < 20 m long): a larger sensor -> ego
@@ -237,6 +244,18 @@ class _PixelGrid:
         """Integer (row, col) (..., 2) of the pixel holding each point (..., 2)."""
         uv = self.to_pixel(xy)
         return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
+
+    def to_cv(self, xy) -> np.ndarray:
+        """Points (..., 2) -> OpenCV pixel coordinates (..., 2) float (see :func:`cv_from_continuous`)."""
+        return cv_from_continuous(self.to_pixel(xy))
+
+    def cv_fixed(self, xy, shift: int, offset: float = 0.0) -> np.ndarray:
+        """Points (..., 2) -> OpenCV fixed-point coordinates int32 with ``shift`` fractional bits (cv2's
+        drawing ``shift``), on a canvas padded by ``offset`` pixels on the top and left."""
+        uv = self.to_cv(xy)
+        if offset:
+            uv = uv + offset
+        return np.round(uv * (1 << shift)).astype(np.int32)
 
     def flat_index(self, xy) -> tuple[np.ndarray, np.ndarray]:
         """(flat pixel index ``row * W + col``, inside the canvas) of each point (..., 2); the index of

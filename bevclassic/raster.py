@@ -22,7 +22,7 @@ __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
     "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
     "RasterTooLargeError", "check_raster_size", "max_raster_mb", "set_max_raster_mb", "MAX_RASTER_ENV",
-    "DEFAULT_MAX_RASTER_MB", "positive_finite",
+    "DEFAULT_MAX_RASTER_MB", "positive_finite", "DRAW_SHIFT", "fill_polygons", "draw_polylines", "fill_disc",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.
@@ -370,6 +370,51 @@ def write_image(path: str | Path, image: np.ndarray, params: Sequence[int] = ())
 def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
     """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
     write_image(path, encode_bitmask(layers))
+
+
+# --- world shapes drawn on a canvas (the synthetic town and the vector-map rasterizer) --------
+#: fractional bits of the drawn vertices (cv2's ``shift``): 1/16 px, so sub-pixel positions survive
+DRAW_SHIFT = 4
+
+
+def _fixed(frame: MapFrame, shapes, pad: float, corner: tuple[int, int]) -> list[np.ndarray]:
+    pts = [frame.cv_fixed(np.asarray(s, float), DRAW_SHIFT, pad) for s in shapes]
+    if corner != (0, 0):  # a whole-pixel move: exact in fixed point
+        d = np.array(corner) * (1 << DRAW_SHIFT)
+        pts = [(p - d).astype(np.int32) for p in pts]
+    return pts
+
+
+def fill_polygons(img: np.ndarray, frame: MapFrame, rings, value=1, *, pad: float = 0.0,
+                  corner: tuple[int, int] = (0, 0)) -> None:
+    """Fill world polygons (a list of (N, 2) rings; one call, so a polygon's holes, given after its outline,
+    stay empty) on ``img``, the canvas of ``frame`` padded by ``pad`` pixels on the top and left, or, with
+    ``corner`` = (col, row), the crop of it whose top-left pixel that is. cv2 sets every pixel the outline
+    touches (8-connected): a polygon grows by half a pixel per side."""
+    import cv2
+
+    if len(rings):
+        cv2.fillPoly(img, _fixed(frame, rings, pad, corner), value, lineType=cv2.LINE_8, shift=DRAW_SHIFT)
+
+
+def draw_polylines(img: np.ndarray, frame: MapFrame, lines, value=1, *, thickness: int = 1,
+                   pad: float = 0.0) -> None:
+    """Draw open world polylines (a list of (N, 2)) ``thickness`` pixels wide (8-connected) on the canvas of
+    ``frame`` padded by ``pad`` pixels (see :func:`fill_polygons`)."""
+    import cv2
+
+    if len(lines):
+        cv2.polylines(img, _fixed(frame, lines, pad, (0, 0)), False, value, thickness=thickness,
+                      lineType=cv2.LINE_8, shift=DRAW_SHIFT)
+
+
+def fill_disc(img: np.ndarray, frame: MapFrame, xy, radius_m: float, value=1) -> None:
+    """Fill the disc of ``radius_m`` round the world point ``xy`` on the canvas of ``frame``."""
+    import cv2
+
+    c = frame.cv_fixed(np.asarray(xy, float)[None], DRAW_SHIFT)[0]
+    cv2.circle(img, (int(c[0]), int(c[1])), int(round(radius_m / frame.resolution * (1 << DRAW_SHIFT))), value,
+               thickness=-1, lineType=cv2.LINE_8, shift=DRAW_SHIFT)
 
 
 # --- map <-> query ---------------------------------------------------------------------

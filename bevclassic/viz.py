@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from .geometry import cv_from_continuous
+
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import EgoFrame, MapFrame, Pose2D
 
@@ -123,8 +125,9 @@ def draw_arrow(img: np.ndarray, frame: "MapFrame", pose: "Pose2D", color, length
     import cv2
 
     tip = pose.transform(np.array([[length_m, 0.0]]))[0]
-    a = frame.to_pixel(pose.xy) * scale
-    b = frame.to_pixel(tip) * scale
+    # continuous pixels of the enlarged picture, then OpenCV's (integers on pixel centres)
+    a = cv_from_continuous(frame.to_pixel(pose.xy) * scale)
+    b = cv_from_continuous(frame.to_pixel(tip) * scale)
     cv2.arrowedLine(img, tuple(int(round(v)) for v in a), tuple(int(round(v)) for v in b), color, 2,
                     tipLength=0.3)
     cv2.circle(img, tuple(int(round(v)) for v in a), 4, color, -1)
@@ -137,7 +140,7 @@ def draw_footprint(img: np.ndarray, frame: "MapFrame", pose: "Pose2D", qframe: "
 
     fh, fw = qframe.extent_m
     corners = np.array([[fh / 2, fw / 2], [fh / 2, -fw / 2], [-fh / 2, -fw / 2], [-fh / 2, fw / 2]])
-    px = frame.to_pixel(pose.transform(corners)) * scale
+    px = cv_from_continuous(frame.to_pixel(pose.transform(corners)) * scale)
     cv2.polylines(img, [np.round(px).astype(np.int32)], True, color, 1)
 
 

@@ -84,3 +84,56 @@ def test_ego_frame_at_round_trips_and_refuses():
         EgoFrame((200, 121), 0.5).at(1.0)
     with pytest.raises(ValueError, match="resolution"):
         f.at(0.0)
+
+
+# --- 8: one continuous -> OpenCV conversion, one fixed-point drawing --------------------------
+
+def test_to_cv_puts_pixel_centres_on_whole_numbers_both_frames():
+    from bevclassic.geometry import cv_from_continuous
+
+    m = MapFrame((2.0, 4.0, 6.0, 7.0), 0.5)
+    rows, cols = np.meshgrid(np.arange(m.shape[0]), np.arange(m.shape[1]), indexing="ij")
+    cv = m.to_cv(m.pixel_center(rows, cols))
+    assert np.allclose(cv[..., 0], cols) and np.allclose(cv[..., 1], rows)
+    e = EgoFrame((4, 6), 1.0)
+    uv = e.to_pixel(e.pixel_centers_ego())
+    assert np.allclose(e.to_cv(e.pixel_centers_ego()), uv - 0.5)
+    assert np.allclose(cv_from_continuous(e.to_pixel(e.to_ego(uv))), uv - 0.5)  # round trip through to_ego
+    fx = m.cv_fixed(m.pixel_center(np.array([1]), np.array([2])), 4, offset=3)
+    assert fx.dtype == np.int32 and fx.tolist() == [[(2 + 3) * 16, (1 + 3) * 16]]
+
+
+def test_fill_polygons_sets_the_pixels_inside_and_keeps_holes_empty():
+    from bevclassic.raster import fill_polygons
+
+    f = MapFrame((0.0, 0.0, 10.0, 10.0), 1.0)
+    img = np.zeros(f.shape, np.uint8)
+    outer = np.array([[1.5, 1.5], [8.5, 1.5], [8.5, 8.5], [1.5, 8.5]])  # pixel centres 1.5 .. 8.5
+    hole = np.array([[3.5, 3.5], [6.5, 3.5], [6.5, 6.5], [3.5, 6.5]])
+    fill_polygons(img, f, [outer, hole], 1)
+    want = np.zeros(f.shape, np.uint8)
+    want[1:9, 1:9] = 1
+    want[4:6, 4:6] = 0  # inside the hole's outline (the outline itself is drawn)
+    assert np.array_equal(img, want)
+    # a crop whose top-left pixel is (col 1, row 1) gets the same pixels
+    crop = np.zeros((8, 8), np.uint8)
+    fill_polygons(crop, f, [outer, hole], 1, corner=(1, 1))
+    assert np.array_equal(crop, want[1:9, 1:9])
+
+
+def test_synth_canvas_and_vector_rasterizer_draw_the_same_pixels():
+    from shapely.geometry import Polygon
+
+    from bevclassic.synth.town import _Canvas
+    import importlib
+
+    vr = importlib.import_module("bevclassic.vector.rasterize")  # the package's ``rasterize`` is the function
+
+    f = MapFrame((0.0, 0.0, 20.0, 15.0), 0.5)
+    ring = np.array([[2.13, 3.07], [15.71, 1.9], [17.2, 12.33], [4.4, 13.9]])
+    a = np.zeros(f.shape, np.uint8)
+    _Canvas(f).polygon(a, ring)
+    pad = vr._PAD
+    b = np.zeros((f.shape[0] + 2 * pad, f.shape[1] + 2 * pad), np.uint8)
+    vr._fill(b, f, Polygon(ring))
+    assert a.sum() > 100 and np.array_equal(a, b[pad:-pad, pad:-pad])

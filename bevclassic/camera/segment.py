@@ -343,7 +343,7 @@ def classify_markings(marking: np.ndarray, frame: EgoFrame, *, camera_xy: np.nda
         out["ped_crossing"] |= patch[lab_img]
     radial = np.zeros(n, bool)
     if camera_xy is not None and len(camera_xy) and config.radial_reject_m > 0:
-        feet = frame.to_pixel(np.asarray(camera_xy, float)[:, :2]) - 0.5  # pixel-index coordinates
+        feet = frame.to_cv(np.asarray(camera_xy, float)[:, :2])  # pixel-index coordinates
         d = np.stack([np.cos(angle), np.sin(angle)], -1)  # (n, 2) long axis in (u, v)
         rel = feet[None, :, :] - cents[:, None, :]  # (n, K, 2)
         off = np.abs(d[:, None, 0] * rel[..., 1] - d[:, None, 1] * rel[..., 0]) * res

@@ -214,22 +214,16 @@ _RAYS: dict = {}
 
 
 class _TownLookup:
-    """Fast point lookups in the town canvases (the camera simulator's inner loop).
-
-    Continuous pixel coordinates are computed directly from the frame's bounds (the
-    same as ``MapFrame.to_pixel``) in float32, without building (N, 2) arrays.
-    """
+    """Point lookups in the town canvases (the camera simulator's inner loop), the points given as
+    separate x and y arrays."""
 
     def __init__(self, frame):
         self.frame = frame
-        self.x0, self.y1 = float(frame.bounds[0]), float(frame.bounds[3])
-        self.inv_res = 1.0 / float(frame.resolution)
-        self.H, self.W = frame.shape
 
     def uv(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """OpenCV pixel-centre coordinates (continuous pixel - 0.5) of world points."""
-        return (((x - self.x0) * self.inv_res - 0.5).astype(np.float32),
-                ((self.y1 - y) * self.inv_res - 0.5).astype(np.float32))
+        """OpenCV pixel coordinates (float32 u, v) of world points, for ``cv2.remap``."""
+        cv = self.frame.to_cv(np.stack([x, y], -1))
+        return cv[..., 0].astype(np.float32), cv[..., 1].astype(np.float32)
 
     def linear(self, img: np.ndarray, x: np.ndarray, y: np.ndarray, fill: float = 0.0) -> np.ndarray:
         import cv2

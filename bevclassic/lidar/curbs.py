@@ -146,7 +146,7 @@ def link_curbs(frame: EgoFrame, xy: np.ndarray, rises_ccw: np.ndarray, ring_key:
 
     H, W = frame.shape
     out = np.zeros((H, W), np.uint8)
-    uv = frame.to_pixel(xy) - 0.5  # OpenCV pixel centres
+    uv = frame.to_cv(xy)
     for side in (False, True):
         sel = np.flatnonzero(rises_ccw == side)
         if len(sel) < 2:

@@ -122,9 +122,9 @@ class GroundModel:
     def height_at(self, xy: np.ndarray) -> np.ndarray:
         """Ground z at ego points (..., 2), bilinear between cell centres (clamped at the edge)."""
         n = self.height.shape[0]
-        uv = self.frame.to_pixel(_grid_xy(xy))
-        fx = np.clip(uv[..., 1] - 0.5, 0, n - 1.000001)
-        fy = np.clip(uv[..., 0] - 0.5, 0, n - 1.000001)
+        uv = self.frame.to_cv(_grid_xy(xy))  # cell centres on whole numbers
+        fx = np.clip(uv[..., 1], 0, n - 1.000001)
+        fy = np.clip(uv[..., 0], 0, n - 1.000001)
         i0 = np.floor(fx).astype(int)
         j0 = np.floor(fy).astype(int)
         ax = fx - i0

@@ -59,13 +59,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..geometry import MapFrame, Pose2D
-from ..raster import CLASSES, MapRaster
+from ..raster import CLASSES, MapRaster, draw_polylines, fill_disc, fill_polygons
 
 __all__ = ["Town", "Road", "make_town", "STYLES"]
 
 STYLES = ("organic", "grid")
 
-_SUB = 4  # cv2 sub-pixel bits: coordinates in 1/16 px
 _LANE_W = 3.5
 
 
@@ -534,45 +533,24 @@ class _Canvas:
         self.shape = frame.shape
         self.res = frame.resolution
 
-    def cv(self, xy) -> np.ndarray:
-        """World (N, 2) -> int32 cv2 points in 1/16 px (cv2 puts integers on pixel centres)."""
-        uv = self.frame.to_pixel(np.asarray(xy, float)) - 0.5
-        return np.round(uv * (1 << _SUB)).astype(np.int32)
-
+    # the town's widths in metres on raster's drawing functions (the vector rasterizer's too)
     def px(self, metres: float) -> int:
         return max(1, int(round(metres / self.res)))
 
     def polyline(self, img, xy, width_m, value=1):
-        import cv2
-
-        cv2.polylines(img, [self.cv(xy)], False, value, thickness=self.px(width_m), lineType=cv2.LINE_8,
-                      shift=_SUB)
+        draw_polylines(img, self.frame, [xy], value, thickness=self.px(width_m))
 
     def lines(self, img, polys, value=1, width_m=None):
-        import cv2
-
-        if polys:
-            t = 1 if width_m is None else self.px(width_m)
-            cv2.polylines(img, [self.cv(p) for p in polys], False, value, thickness=t,
-                          lineType=cv2.LINE_8, shift=_SUB)
+        draw_polylines(img, self.frame, polys, value, thickness=1 if width_m is None else self.px(width_m))
 
     def polygon(self, img, xy, value=1):
-        import cv2
-
-        cv2.fillPoly(img, [self.cv(xy)], value, lineType=cv2.LINE_8, shift=_SUB)
+        fill_polygons(img, self.frame, [xy], value)
 
     def polygons(self, img, polys, value=1):
-        import cv2
-
-        if polys:
-            cv2.fillPoly(img, [self.cv(p) for p in polys], value, lineType=cv2.LINE_8, shift=_SUB)
+        fill_polygons(img, self.frame, polys, value)
 
     def disc(self, img, xy, radius_m, value=1):
-        import cv2
-
-        c = self.cv(np.asarray(xy, float)[None])[0]
-        cv2.circle(img, (int(c[0]), int(c[1])), int(round(radius_m / self.res * (1 << _SUB))), value,
-                   thickness=-1, lineType=cv2.LINE_8, shift=_SUB)
+        fill_disc(img, self.frame, xy, radius_m, value)
 
 
 def _rect(centre, tangent, length, depth):
@@ -1147,11 +1125,8 @@ def _roi(cvs, poly, pad=1):
 
 
 def _poly_mask(cvs, poly, r0, r1, c0, c1):
-    import cv2
-
     m = np.zeros((r1 - r0, c1 - c0), np.uint8)
-    pts = cvs.cv(poly) - np.array([c0, r0]) * (1 << _SUB)
-    cv2.fillPoly(m, [pts.astype(np.int32)], 1, lineType=cv2.LINE_8, shift=_SUB)
+    fill_polygons(m, cvs.frame, [poly], 1, corner=(c0, r0))
     return m.astype(bool)
 
 

@@ -16,7 +16,8 @@ and resolution.
   lookup), so a small window of a large city costs little.
 
 All metre -> pixel conversions go through :class:`~bevclassic.geometry.MapFrame`; the
-OpenCV half-pixel shift happens only in :func:`_to_cv`.
+drawing (fixed point, the OpenCV half-pixel shift) is :mod:`bevclassic.raster`'s
+``fill_polygons`` / ``draw_polylines``, which the synthetic town draws with too.
 """
 from __future__ import annotations
 
@@ -30,12 +31,12 @@ from shapely.ops import substring
 
 from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
-from ..raster import CLASSES, BEVRaster, MapRaster, check_raster_size, positive_finite, render_query
+from ..raster import (CLASSES, BEVRaster, MapRaster, check_raster_size, draw_polylines, fill_polygons,
+                      positive_finite, render_query)
 from .model import AreaFeature, LineFeature, VectorMap
 
 __all__ = ["rasterize", "map_frame_for", "window_frame", "check_resolution", "render_vector_query", "dashed"]
 
-_SHIFT = 4
 # drawing happens on a canvas padded by this many pixels, then cropped: OpenCV clips
 # lines to the image after rounding, which would nibble at lines ending on the border
 _PAD = 3
@@ -159,12 +160,6 @@ def _inside(p: np.ndarray, q: np.ndarray, box: Sequence[float]) -> tuple[float, 
     return (t0, t1) if t0 <= t1 else None
 
 
-def _to_cv(frame: MapFrame, coords) -> np.ndarray:
-    """World (N, 2) -> OpenCV fixed-point pixel coordinates (N, 2) int32."""
-    uv = frame.to_pixel(np.asarray(coords, float)[:, :2]) - 0.5 + _PAD  # OpenCV: integers on centres
-    return np.round(uv * (1 << _SHIFT)).astype(np.int32)
-
-
 def _fill_exact(mask: np.ndarray, frame: MapFrame, geom) -> None:
     """Fill so that exactly the pixels whose centres are inside ``geom`` are set."""
     half = frame.resolution / 2
@@ -176,23 +171,17 @@ def _fill_exact(mask: np.ndarray, frame: MapFrame, geom) -> None:
 
 
 def _fill(mask: np.ndarray, frame: MapFrame, geom) -> None:
-    import cv2
-
     for poly in getattr(geom, "geoms", [geom]):
         if poly.geom_type == "Polygon" and not poly.is_empty:
-            rings = [_to_cv(frame, poly.exterior.coords)] + [_to_cv(frame, h.coords) for h in poly.interiors]
-            cv2.fillPoly(mask, rings, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+            rings = [poly.exterior.coords] + [h.coords for h in poly.interiors]
+            fill_polygons(mask, frame, rings, 1, pad=_PAD)
         elif poly.geom_type in ("MultiPolygon", "GeometryCollection"):
             _fill(mask, frame, poly)
 
 
 def _trace(mask: np.ndarray, frame: MapFrame, geom) -> None:
-    import cv2
-
-    lines = [g for g in getattr(geom, "geoms", [geom]) if g.geom_type == "LineString" and not g.is_empty]
-    if lines:
-        cv2.polylines(mask, [_to_cv(frame, g.coords) for g in lines], False, 1, thickness=1,
-                      lineType=cv2.LINE_8, shift=_SHIFT)
+    lines = [g.coords for g in getattr(geom, "geoms", [geom]) if g.geom_type == "LineString" and not g.is_empty]
+    draw_polylines(mask, frame, lines, 1, pad=_PAD)
 
 
 def _line_geometry(vmap: VectorMap, f: LineFeature, clip: Sequence[float]):
