@@ -137,3 +137,33 @@ def test_synth_canvas_and_vector_rasterizer_draw_the_same_pixels():
     b = np.zeros((f.shape[0] + 2 * pad, f.shape[1] + 2 * pad), np.uint8)
     vr._fill(b, f, Polygon(ring))
     assert a.sum() > 100 and np.array_equal(a, b[pad:-pad, pad:-pad])
+
+
+# --- 9: grid snaps through grid_steps, Positions on a MapFrame --------------------------------
+
+def test_positions_world_and_fractional_are_the_frames_conversions():
+    from bevclassic.grid import SearchGrid
+    from bevclassic.retrieval._common import Positions
+
+    grid = SearchGrid((100.0, 200.0, 600.0, 700.0), 10)
+    pos = Positions.of(grid, 4.0, (101.5, 698.5))
+    assert pos.origin == (101.5, 698.5) and pos.resolution == 4.0
+    assert pos.shape == (125, 125)  # (698.5 - 200) / 4 -> 124 steps + 1
+    ij = (np.array([0.0, 3.0, 124.0, 2.25]), np.array([0.0, 7.0, 0.0, 1.5]))
+    xy = pos.world(*ij)
+    assert np.allclose(xy[:, 0], [101.5 + 0, 101.5 + 28, 101.5, 101.5 + 6])
+    assert np.allclose(xy[:, 1], [698.5, 698.5 - 12, 698.5 - 496, 698.5 - 9])
+    fi, fj = pos.fractional(xy)
+    assert np.allclose(fi, ij[0]) and np.allclose(fj, ij[1])
+    assert pos.indices_of(xy) == [(0, 0), (3, 7), (124, 0), (2, 2)]  # 2.25 -> 2, 1.5 -> 2 (halves to even)
+    assert pos.cell(124, 0) == (9, 0)
+
+
+def test_search_window_snap_refuses_a_window_of_no_whole_pixels():
+    from bevclassic.synth.search_window import perturbed_window
+
+    rng = np.random.default_rng(0)
+    w = perturbed_window((500.0, 500.0), rng, map_bounds=(0.0, 0.0, 1000.0, 1000.0), window_m=450.0, resolution=0.3)
+    assert all(abs(v / 0.3 - round(v / 0.3)) < 1e-6 for v in w[:2]) and w[2] - w[0] == pytest.approx(450.0)
+    with pytest.raises(ValueError, match="not a whole number of 0.3 m pixels"):
+        perturbed_window((500.0, 500.0), rng, map_bounds=(0.0, 0.0, 1000.0, 1000.0), window_m=500.0, resolution=0.3)

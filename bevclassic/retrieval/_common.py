@@ -29,20 +29,24 @@ class Positions:
     Attributes
     ----------
     grid : SearchGrid
-    origin : (x, y) world metres of position (0, 0), the window's north-west corner
-        (snapped to the canvas pixels, so within a map pixel of it)
-    resolution : float, metres between neighbouring positions
-    shape : (h, w)
+    frame : MapFrame whose pixel corners are the positions: position (i, j) is the north-west
+        corner of pixel (row i, col j), world ``frame.to_world((j, i))``; its north-west corner
+        is the window's (snapped to the canvas pixels, so within a map pixel of it)
     cell_rows : (h,) int, grid row of each position row
     cell_cols : (w,) int, grid column of each position column
     """
 
     grid: SearchGrid
-    origin: tuple[float, float]
-    resolution: float
-    shape: tuple[int, int]
+    frame: MapFrame
     cell_rows: np.ndarray
     cell_cols: np.ndarray
+
+    @classmethod
+    def at(cls, grid: SearchGrid, origin: tuple[float, float], resolution: float, shape: tuple[int, int],
+           cell_rows: np.ndarray, cell_cols: np.ndarray) -> "Positions":
+        """``shape`` positions ``resolution`` apart from ``origin`` (position (0, 0)) east- and southwards."""
+        (ox, oy), r, (h, w) = origin, float(resolution), shape
+        return cls(grid, MapFrame((ox, oy - h * r, ox + w * r, oy), r), cell_rows, cell_cols)
 
     @classmethod
     def of(cls, grid: SearchGrid, resolution: float, origin: tuple[float, float] | None = None) -> "Positions":
@@ -54,7 +58,22 @@ class Positions:
         ys = oy - np.arange(h) * resolution
         cols = grid.cells_of(np.stack([xs, np.full(w, y1)], -1), clip=True)[:, 1]
         rows = grid.cells_of(np.stack([np.full(h, x0), ys], -1), clip=True)[:, 0]
-        return cls(grid, (ox, oy), float(resolution), (h, w), rows, cols)
+        return cls.at(grid, (ox, oy), resolution, (h, w), rows, cols)
+
+    @property
+    def origin(self) -> tuple[float, float]:
+        """(x, y) world metres of position (0, 0)."""
+        return (self.frame.bounds[0], self.frame.bounds[3])
+
+    @property
+    def resolution(self) -> float:
+        """Metres between neighbouring positions."""
+        return self.frame.resolution
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(h, w) positions."""
+        return self.frame.shape
 
     @classmethod
     def of_canvas(cls, grid: SearchGrid, frame: MapFrame, pad: int) -> "Positions":
@@ -64,9 +83,7 @@ class Positions:
 
     def world(self, i, j) -> np.ndarray:
         """World (x, y) of (possibly fractional) position indices."""
-        ox, oy = self.origin
-        return np.stack([ox + np.asarray(j, float) * self.resolution,
-                         oy - np.asarray(i, float) * self.resolution], -1)
+        return self.frame.to_world(np.stack([np.asarray(j, float), np.asarray(i, float)], -1))
 
     def index_of(self, xy) -> tuple[int, int]:
         """Nearest position (i, j) to a world point, clipped to the surface."""
@@ -74,9 +91,8 @@ class Positions:
 
     def fractional(self, xy) -> tuple[np.ndarray, np.ndarray]:
         """Fractional position indices (i, j) of the world points ``xy`` (n, 2): :meth:`world`'s inverse."""
-        ox, oy = self.origin
-        xy = np.asarray(xy, float).reshape(-1, 2)
-        return (oy - xy[:, 1]) / self.resolution, (xy[:, 0] - ox) / self.resolution
+        uv = self.frame.to_pixel(np.asarray(xy, float).reshape(-1, 2))
+        return uv[:, 1], uv[:, 0]
 
     def indices_of(self, xy) -> list[tuple[int, int]]:
         """Nearest positions (i, j) to the world points ``xy`` (n, 2), clipped to the surface."""

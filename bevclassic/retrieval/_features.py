@@ -211,8 +211,8 @@ def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequenc
     frame = MapFrame((cx0, cy1 - nrows * resolution, cx0 + ncols * resolution, cy1), resolution)
     out = np.zeros((len(specs) + 1, nrows, ncols), np.float32)
     # the raster's pixel offset in the canvas at the raster's resolution
-    c_off = int(round((mx0 - cx0) / res))
-    r_off = int(round((cy1 - my1) / res))
+    c_off = grid_steps(mx0, cx0, res, "nearest")
+    r_off = grid_steps(cy1, my1, res, "nearest")
     H, W = window.layers.shape[1:]
     c0, c1 = max(0, c_off), min(ncols * f, c_off + W)
     halo = edge_halo_px(specs, edge_sigma_m, res)

@@ -118,7 +118,7 @@ def _cell_centre_positions(grid: SearchGrid, shape) -> C.Positions:
     rows, cols = grid.shape
     cw, ch = grid.cell_size
     x0, _, _, y1 = grid.window
-    return C.Positions(grid, (x0 + cw / 2, y1 - ch / 2), float(cw), (rows, cols), np.arange(rows), np.arange(cols))
+    return C.Positions.at(grid, (x0 + cw / 2, y1 - ch / 2), float(cw), (rows, cols), np.arange(rows), np.arange(cols))
 
 
 @register("retriever", "descriptors")

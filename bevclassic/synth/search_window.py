@@ -29,6 +29,8 @@ import math
 
 import numpy as np
 
+from ..geometry import _shape_of, grid_steps
+
 __all__ = ["perturbed_window", "sample_rng", "PAPER_WINDOW_M", "PAPER_MAX_OFFSET_M", "PAPER_GRID_CELLS"]
 
 #: The paper's search window edge length (metres), offset bound and grid.
@@ -88,9 +90,7 @@ def perturbed_window(true_xy, rng: np.random.Generator, *, map_bounds, window_m:
         raise ValueError(f"true_xy {true_xy!r} and map_bounds {map_bounds!r} must be finite")
     if not (resolution > 0 and window_m > 0 and max_offset_m >= 0):
         raise ValueError("resolution and window_m must be positive and max_offset_m non-negative")
-    n_px = window_m / resolution
-    if abs(n_px - round(n_px)) > 1e-6:
-        raise ValueError(f"window_m {window_m} is not a whole number of {resolution} m pixels")
+    _shape_of(window_m, resolution, "window_m")  # ValueError: not a whole number of pixels
     if max_offset_m >= window_m / 2:
         raise ValueError(f"max_offset_m {max_offset_m} must be < window_m / 2 = {window_m / 2} "
                          "(else the truth could fall outside the window)")
@@ -103,8 +103,8 @@ def perturbed_window(true_xy, rng: np.random.Generator, *, map_bounds, window_m:
     lo = []
     for c, t, b0, b1 in ((cx, x, bx0, bx1), (cy, y, by0, by1)):
         # snap the low corner to the map's pixel grid, then shift inside the map
-        k = round((c - window_m / 2 - b0) / resolution)
-        k_max = int(round((b1 - b0 - window_m) / resolution))
+        k = grid_steps(c - window_m / 2, b0, resolution, "nearest")
+        k_max = grid_steps(b1 - b0 - window_m, 0.0, resolution, "nearest")  # steps in the room left
         k = min(max(k, 0), k_max)
         # snapping moves the edge by < 1 px; keep the truth strictly inside regardless
         while b0 + k * resolution > t and k > 0:
