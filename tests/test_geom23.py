@@ -167,3 +167,20 @@ def test_search_window_snap_refuses_a_window_of_no_whole_pixels():
     assert all(abs(v / 0.3 - round(v / 0.3)) < 1e-6 for v in w[:2]) and w[2] - w[0] == pytest.approx(450.0)
     with pytest.raises(ValueError, match="not a whole number of 0.3 m pixels"):
         perturbed_window((500.0, 500.0), rng, map_bounds=(0.0, 0.0, 1000.0, 1000.0), window_m=500.0, resolution=0.3)
+
+
+def test_descriptor_cells_mode_puts_each_candidate_at_its_cells_centre_on_a_rectangular_grid():
+    from bevclassic.geometry import Pose2D
+    from bevclassic.grid import SearchGrid
+    from bevclassic.registry import create
+    from bevclassic.synth.town import make_town
+
+    town = make_town(5, size_m=400.0)
+    grid = SearchGrid((50.0, 50.0, 350.0, 350.0), (6, 3))  # cells 100 m wide, 50 m tall
+    r = create("retriever", "descriptors", {"mode": "cells", "max_candidates": 18})
+    index = r.prepare(town.map, grid)
+    res = r.retrieve(town.render(Pose2D(200.0, 120.0, 0.3)), index)
+    assert len(res.candidates) >= 6
+    for c in res.candidates:
+        # before: row r was described and placed at y1 - 25 - 100 r (off the window from row 3 on)
+        assert np.allclose(c.pose.xy, grid.cell_center(*c.cell)), (c.cell, c.pose)

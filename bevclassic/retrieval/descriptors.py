@@ -115,6 +115,8 @@ class DescriptorIndex:
 
 
 def _cell_centre_positions(grid: SearchGrid, shape) -> C.Positions:
+    """One position per cell, for ``cell_pool`` / ``top_cells``; ``world`` is the cell centre only for square
+    cells (``SearchGrid.cell_center`` is the one to read)."""
     rows, cols = grid.shape
     cw, ch = grid.cell_size
     x0, _, _, y1 = grid.window
@@ -169,7 +171,7 @@ class DescriptorRetriever:
             coef = np.zeros((K, cfg.rings, cfg.harmonics + 1) + grid.shape, np.complex64)
             for a in range(grid.rows):
                 for b in range(grid.cols):
-                    i, j = full.index_of(pos.world(a, b))
+                    i, j = full.index_of(grid.cell_center(a, b))
                     patch = canvas.channels[:, i:i + size, j:j + size]
                     coef[..., a, b] = np.einsum("kij,rhij->krh", patch, kern)
             return DescriptorIndex.build(grid, [s.name for s in self.specs], coef, pos)
@@ -218,7 +220,9 @@ class DescriptorRetriever:
             prof = np.real(np.exp(1j * np.outer(yaws, harm)) @ per_k)
             heads = C.heading_modes(prof, yaws, cfg.headings_per_candidate, min_separation=sep)
             heads = [(y, float(cells[r, c]) * (p / max(heads[0][1], 1e-12))) for y, p in heads]
-            x, y = pos.world(i, j)
+            # a cell-centre index's positions are the cells (their rows and columns need not be equally far
+            # apart: a 10 x 5 grid of a square window): read the centre off the grid
+            x, y = index.grid.cell_center(r, c) if cfg.mode == "cells" else pos.world(i, j)
             entries.append(((r, c), float(cells[r, c]), float(x), float(y), heads[0][0], heads))
         debug = {"surface": surface, "resolution": pos.resolution, "ring_coverage": cover}
         return build_candidates(entries, cells, max_candidates=cfg.max_candidates, debug=debug)
