@@ -4,6 +4,14 @@ A raster is a class stack ``layers`` of shape (C, H, W) plus its class names and
 its canvas (:class:`~bevclassic.geometry.EgoFrame` for a BEV query,
 :class:`~bevclassic.geometry.MapFrame` for a base map). BEV rasters also carry a
 validity mask: pixels the sensors did not observe are *unknown*, not "no road".
+
+The map beyond a window is unknown too, and the two kinds of canvas the search cuts from a
+map say so in the way their consumer needs: the retrievers' feature canvas
+(``retrieval._features.map_canvas``) holds zeros there plus a validity channel, which the
+retrievers hand to the NCC kernels (:mod:`bevclassic.ncc`) as the map's known part; the
+aligners' class canvas (``alignment._search.class_canvas``) holds each class's mean over the
+known part, so OpenCV's unmasked correlations and ECC see no structure (no edge, no
+variance) there.
 """
 from __future__ import annotations
 

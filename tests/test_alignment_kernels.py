@@ -152,11 +152,11 @@ def test_valid_radius_is_the_farthest_valid_pixel_corner():
 
 
 @pytest.mark.parametrize("resolution", [0.5, 1.0, 2.0])
-def test_map_canvas_is_the_block_mean_of_the_window_and_the_known_mean_outside(resolution):
+def test_class_canvas_is_the_block_mean_of_the_window_and_the_known_mean_outside(resolution):
     """The aligner's map canvas against a brute-force one: each canvas pixel the mean of the
     window pixels it covers, the known mask where the window is, and each class' mean over the
     known pixels outside it; canvases inside the window, over its edges and around all of it."""
-    from bevclassic.alignment._search import map_canvas
+    from bevclassic.alignment._search import class_canvas
     from bevclassic.geometry import MapFrame
     from bevclassic.raster import MapRaster
 
@@ -169,7 +169,7 @@ def test_map_canvas_is_the_block_mean_of_the_window_and_the_known_mean_outside(r
     f = int(round(resolution / wres))
     for bounds in ((110.0, 50.0, 130.0, 70.0), (90.0, 30.0, 121.0, 61.0), (150.0, 80.0, 171.0, 97.0),
                    (80.0, 20.0, 180.0, 100.0), (0.0, 0.0, 20.0, 20.0)):
-        got, known, frame = map_canvas(window, classes, bounds, resolution)
+        got, known, frame = class_canvas(window, classes, bounds, resolution)
         bx0, by0, bx1, by1 = frame.bounds
         assert bx0 <= bounds[0] and by0 <= bounds[1] and bx1 >= bounds[2] and by1 >= bounds[3]
         # the canvas at the window's resolution, zero outside the window, then block means

@@ -471,13 +471,13 @@ def test_raster_guard_covers_segmenters_towns_and_search_canvases():
             registry.create("segmenter", name, {"size_m": 2000.0, "resolution": 0.02})
     with pytest.raises(RasterTooLargeError, match="synthetic town"):
         make_town(0, size_m=20000.0, resolution=0.05)
-    from bevclassic.alignment._search import map_canvas
+    from bevclassic.alignment._search import class_canvas
     from bevclassic.geometry import MapFrame
     from bevclassic.raster import CLASSES, MapRaster
 
     window = MapRaster(np.zeros((6, 20, 20), bool), CLASSES, MapFrame((0.0, 0.0, 10.0, 10.0), 0.5))
     with pytest.raises(RasterTooLargeError, match="search canvas"):
-        map_canvas(window, CLASSES, (0.0, 0.0, 100000.0, 100000.0), 0.5)
+        class_canvas(window, CLASSES, (0.0, 0.0, 100000.0, 100000.0), 0.5)
 
 
 @pytest.mark.parametrize("argv,fragment", [

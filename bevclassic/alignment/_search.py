@@ -23,7 +23,7 @@ from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
-__all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
+__all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "class_canvas",
            "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "stacked_query", "live_planes",
            "rotate_stacked_query", "rotate_masks", "area_resize", "query_to_window_transform",
            "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
@@ -111,13 +111,14 @@ def query_at(query: BEVRaster, classes: tuple[str, ...], resolution: float
     return layers, vv, frame
 
 
-def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: float
-               ) -> tuple[np.ndarray, np.ndarray, MapFrame]:
-    """The map on a north-up canvas covering ``bounds`` at ``resolution``.
+def class_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: float
+                 ) -> tuple[np.ndarray, np.ndarray, MapFrame]:
+    """The map's class layers on a north-up canvas covering ``bounds`` at ``resolution`` (the aligners').
 
     ``bounds`` is snapped outwards to the window's pixel grid at ``resolution``
     (anchored at the window's south-west corner). Parts outside the window are
-    unknown: they are filled with each class' mean over the known part.
+    unknown: each class' mean over the known part (see "The map beyond a window" in
+    :mod:`bevclassic.raster`).
 
     Returns
     -------
@@ -183,6 +184,10 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
                  else np.zeros(len(classes), np.float32))
         layers = layers + (1.0 - known)[None] * means[:, None, None]
     return layers.astype(np.float32, copy=False), known > 0.5, frame  # a fresh array already
+
+
+#: the earlier name, still imported by integrity.py (whose owner moves it to ``class_canvas``): not in __all__
+map_canvas = class_canvas
 
 
 def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
@@ -336,7 +341,7 @@ def canvas_ncc(query: BEVRaster, layers: np.ndarray, frame: MapFrame, pose: Pose
     Parameters
     ----------
     query : BEVRaster
-    layers : (C, H, W) float32, the map canvas of ``classes`` (see :func:`map_canvas`)
+    layers : (C, H, W) float32, the map canvas of ``classes`` (see :func:`class_canvas`)
     frame : MapFrame of the canvas
     pose : world pose of the query's ego
     classes : the classes of ``layers`` (all present in the query)

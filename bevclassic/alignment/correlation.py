@@ -79,7 +79,7 @@ from ..registry import register
 from ..stages import Alignment, Candidate
 from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc_centre_var
 from ..retrieval._common import parabola, peak_offset
-from ._search import (SearchRegion, canvas_ncc, common_classes, live_planes, map_canvas, query_at,
+from ._search import (SearchRegion, canvas_ncc, class_canvas, common_classes, live_planes, query_at,
                       query_to_window_transform, rotate_masks, rotate_stacked_query, rotated_canvas_frame,
                       search_region, seed_headings, stacked_query, valid_radius_m)
 
@@ -207,7 +207,7 @@ def _search_canvas(window: MapRaster, classes, weights, level: _Level, center_bo
     (``grouped``: split by the level's marking reach, when it has one)."""
     h = level.half_m
     b = (center_bounds[0] - h, center_bounds[1] - h, center_bounds[2] + h, center_bounds[3] + h)
-    layers, _known, frame = map_canvas(window, classes, b, level.resolution)
+    layers, _known, frame = class_canvas(window, classes, b, level.resolution)
     layers = _blur(layers, level.blur_m / level.resolution) * weights[:, None, None]
     if grouped and level.marking is not None:
         return GroupedMapSpectrum(layers, level.canvas.shape, level.marking), frame
@@ -858,7 +858,7 @@ def placement_ncc(query: BEVRaster, window: MapRaster, pose: Pose2D) -> float:
     if not classes:
         return -1.0
     half = 0.5 * math.hypot(*query.frame.extent_m) + 1.0
-    layers, known, frame = map_canvas(window, classes, (pose.x - half, pose.y - half,
+    layers, known, frame = class_canvas(window, classes, (pose.x - half, pose.y - half,
                                                         pose.x + half, pose.y + half),
                                       window.frame.resolution)
     return canvas_ncc(query, layers, frame, pose, classes, known)

@@ -27,7 +27,7 @@ from ..raster import BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
 from ._render import ecc_channels
-from ._search import (canvas_ncc, common_classes, map_canvas, pose_from_transform,
+from ._search import (canvas_ncc, class_canvas, common_classes, pose_from_transform,
                       query_to_window_transform)
 from .correlation import CONFIDENCE_THRESHOLD, CorrelationAligner
 
@@ -85,7 +85,7 @@ class EccAligner:
         cfg = self.config
         classes = common_classes(query, window)
         half = 0.5 * math.hypot(*query.frame.extent_m) + cfg.max_shift_m + 2.0
-        layers, known, frame = map_canvas(window, classes,
+        layers, known, frame = class_canvas(window, classes,
                                           (seed.x - half, seed.y - half, seed.x + half, seed.y + half),
                                           query.resolution)
         q = query.with_classes(classes)

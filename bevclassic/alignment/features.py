@@ -41,7 +41,7 @@ from ..registry import register
 from ..stages import Alignment, Candidate
 from ._render import detection_mask, render
 from .ransac import ransac_fit
-from ._search import common_classes, map_canvas, pose_from_transform, search_region
+from ._search import class_canvas, common_classes, pose_from_transform, search_region
 
 __all__ = ["FeatureAligner", "OrbAligner", "SiftAligner", "AkazeAligner", "CONFIDENCE_THRESHOLD"]
 
@@ -190,7 +190,7 @@ class FeatureAligner:
         region = search_region(window, grid, candidate)
         b = region.block
         m = cfg.map_margin_m
-        map_layers, known, canvas = map_canvas(window, classes, (b[0] - m, b[1] - m, b[2] + m, b[3] + m),
+        map_layers, known, canvas = class_canvas(window, classes, (b[0] - m, b[1] - m, b[2] + m, b[3] + m),
                                                query.resolution)
         q = query.with_classes(classes)
         q_img = render(q.layers, classes, q.valid, mode=cfg.rendering, blur_px=cfg.blur_px,

@@ -193,7 +193,8 @@ def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequenc
                resolution: float, pad: int, edge_sigma_m: float, strip_px: int = 512) -> MapCanvas:
     """Channels of ``window`` on a canvas covering ``window_bounds`` plus ``pad`` pixels.
 
-    Map outside the raster is treated as empty (no class). The canvas origin is the
+    Map outside the raster: zeros, with 0 in the validity channel (see "The map beyond a window" in
+    :mod:`bevclassic.raster`). The canvas origin is the
     window's north-west corner minus the border, snapped to the map's pixel grid. The
     raster is processed in strips of about ``strip_px`` raster rows (plus the reach of the
     edge softening), so a city map never needs its channels at full resolution at once;
