@@ -44,6 +44,7 @@ from ._io import atomic_write_text, check_own_folder, own_folder_lock, remove_st
 from . import integrity
 from .geometry import Pose2D, grid_steps, pixel_transform, warp_layers
 from .localizer import LocalizationResult, Localizer
+from .raster import project_query_to_map
 from .viz import (CYAN, GREEN, ORANGE, RED, WHITE, colorize, draw_arrow, draw_footprint, draw_text, fit, heat,
                   label, save_rgb, tile)
 
@@ -219,9 +220,7 @@ def _overlay(window, result: LocalizationResult, truth: Pose2D | None, half_m: f
         mp = warp_layers(window.layers[:, rs, cs].astype(np.float32), m_from_w, sub.shape, interpolation="nearest")
     else:  # the pose is off the map: no map to show under the query
         mp = np.zeros((len(window.classes),) + sub.shape, np.float32)
-    q_to_sub = pixel_transform(sub.pixel_from_world(), pose, result.query.frame.pixel_from_ego())
-    ql = warp_layers(result.query.layers, q_to_sub, sub.shape, interpolation="nearest")
-    qv = warp_layers(result.query.valid.astype(np.float32), q_to_sub, sub.shape, interpolation="nearest") > 0.5
+    ql, qv = project_query_to_map(result.query, pose, sub)
     map_rgb = colorize(mp, window.classes).astype(np.float32)
     q_rgb = colorize(ql, result.query.classes).astype(np.float32)
     out = map_rgb * 0.45

@@ -26,12 +26,14 @@ them into scores in one of two ways (``combine``):
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["rspectrum", "padded_rfft2", "template_spectrum", "irfft2_head", "fast_shape", "normalise",
            "masked_ncc", "masked_ncc_local", "masked_ncc_shifted", "combine", "MapSpectrum", "joint_ncc", "joint_ncc_shared_var",
            "joint_ncc_centre_var", "map_variance", "GroupedMapSpectrum", "channel_sum", "live_channels",
-           "support_box"]
+           "support_box", "ncc_at", "placement_ncc"]
 
 # masked_ncc_local: floats of the map windows copied at once (a few MB: they stay in cache)
 _BATCH_FLOATS = 1 << 20
@@ -747,3 +749,57 @@ class GroupedMapSpectrum:
         marks = templates[:, self.mark][(Ellipsis,) + self.box]
         num_m, qe_m, _ = _numerator(self.specs[1], marks, self.marking_mask(masks), alone)
         return _finish(num_a + num_m, qe_a + qe_m, n, var)
+
+
+# -- one placement: the localizer's and the refiners' score of a pose -----------------------
+def ncc_at(query, layers: np.ndarray, frame, pose, classes: tuple[str, ...], known: np.ndarray | None = None) -> float:
+    """Masked multi-class (joint) NCC of the query placed at one ``pose`` on a map canvas, by direct sums
+    (the query drawn into the canvas; the FFT kernels above score every offset at once).
+
+    Parameters
+    ----------
+    query : BEVRaster
+    layers : (C, H, W) float32, the map canvas of ``classes`` (``alignment._search.class_canvas``)
+    frame : MapFrame of the canvas
+    pose : world pose of the query's ego
+    classes : the classes of ``layers`` (all present in the query)
+    known : (H, W) bool, optional; where the canvas holds map data (others do not count)
+
+    Returns
+    -------
+    float in [-1, 1]: the joint NCC over the query's observed pixels (-1 if none).
+    """
+    from .raster import project_query_to_map
+
+    q = query.with_classes(classes)
+    ql, m = project_query_to_map(q, pose, frame, interpolation="linear")
+    if known is not None:
+        m = m & known
+    if float(m.sum()) < 1:
+        return -1.0
+    a = ql[:, m]
+    b = layers[:, m]
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def placement_ncc(query, window, pose) -> float:
+    """Masked multi-class NCC of the query at ``pose`` on the window, at the map's resolution.
+
+    The same score for any pose in any block (unweighted classes, no blur, only
+    pixels the query observed and the window holds), so answers of different
+    coarse candidates can be compared with it (``LocalizerConfig.select = "ncc"``).
+    Returns a float in [-1, 1]; -1 when the query covers no pixel of the window.
+    """
+    from .alignment._search import class_canvas, common_classes
+
+    classes = common_classes(query, window)
+    if not classes:
+        return -1.0
+    half = 0.5 * math.hypot(*query.frame.extent_m) + 1.0
+    layers, known, frame = class_canvas(window, classes, (pose.x - half, pose.y - half,
+                                                        pose.x + half, pose.y + half),
+                                        window.frame.resolution)
+    return ncc_at(query, layers, frame, pose, classes, known)

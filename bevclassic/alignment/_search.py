@@ -26,7 +26,7 @@ from ..stages import Candidate
 __all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "class_canvas",
            "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "stacked_query", "live_planes",
            "rotate_stacked_query", "rotate_masks", "area_resize", "query_to_window_transform",
-           "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
+           "common_classes", "TransformCheck", "pose_from_transform"]
 
 
 @dataclass(frozen=True)
@@ -332,36 +332,3 @@ def pose_from_transform(transform: np.ndarray, query_frame: EgoFrame, map_frame:
     skew = math.degrees(math.atan2(f[0] * l[1] - f[1] * l[0], f @ l)) - 90.0
     return TransformCheck(Pose2D(float(world[0, 0]), float(world[0, 1]), yaw),
                           float(np.hypot(*f) / axis_m), float(np.hypot(*l) / axis_m), float(skew))
-
-
-def canvas_ncc(query: BEVRaster, layers: np.ndarray, frame: MapFrame, pose: Pose2D,
-               classes: tuple[str, ...], known: np.ndarray | None = None) -> float:
-    """Masked multi-class NCC of the query placed at ``pose`` on a map canvas.
-
-    Parameters
-    ----------
-    query : BEVRaster
-    layers : (C, H, W) float32, the map canvas of ``classes`` (see :func:`class_canvas`)
-    frame : MapFrame of the canvas
-    pose : world pose of the query's ego
-    classes : the classes of ``layers`` (all present in the query)
-    known : (H, W) bool, optional; where the canvas holds map data (others do not count)
-
-    Returns
-    -------
-    float in [-1, 1]: the joint NCC over the query's observed pixels (-1 if none).
-    """
-    from ..raster import project_query_to_map
-
-    q = query.with_classes(classes)
-    ql, m = project_query_to_map(q, pose, frame, interpolation="linear")
-    if known is not None:
-        m = m & known
-    if float(m.sum()) < 1:
-        return -1.0
-    a = ql[:, m]
-    b = layers[:, m]
-    a = a - a.mean(axis=1, keepdims=True)
-    b = b - b.mean(axis=1, keepdims=True)
-    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-    return float((a * b).sum() / den) if den > 0 else 0.0

@@ -78,13 +78,15 @@ from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
 from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc_centre_var
+# placement_ncc lives in ncc.py; the name stays importable here for localizer.py (the lead moves its import)
+from ..ncc import placement_ncc  # noqa: F401
 from ..retrieval._common import parabola, peak_offset
-from ._search import (SearchRegion, canvas_ncc, class_canvas, common_classes, live_planes, query_at,
+from ._search import (SearchRegion, class_canvas, common_classes, live_planes, query_at,
                       query_to_window_transform, rotate_masks, rotate_stacked_query, rotated_canvas_frame,
                       search_region, seed_headings, stacked_query, valid_radius_m)
 
 __all__ = ["CorrelationAligner", "CONFIDENCE_THRESHOLD", "CONFIDENCE_SCALE", "Peak",
-           "correlation_search", "placement_ncc", "last_level_peak_near", "last_level_along_road"]
+           "correlation_search", "last_level_peak_near", "last_level_along_road"]
 
 #: answers at or above this confidence are the trustworthy ones
 CONFIDENCE_THRESHOLD = 0.3
@@ -843,22 +845,3 @@ def correlation_confidence(best: float, second: float) -> float:
     if best <= 1e-9:  # no level-0 evidence (a corridor answer at a heading level 0 never swept)
         return 0.0
     return float(np.clip((1.0 - max(second, 0.0) / best) / CONFIDENCE_SCALE, 0.0, 1.0))
-
-
-
-def placement_ncc(query: BEVRaster, window: MapRaster, pose: Pose2D) -> float:
-    """Masked multi-class NCC of the query at ``pose`` on the window, at the map's resolution.
-
-    The same score for any pose in any block (unweighted classes, no blur, only
-    pixels the query observed and the window holds), so answers of different
-    coarse candidates can be compared with it (``LocalizerConfig.select = "ncc"``).
-    Returns a float in [-1, 1]; -1 when the query covers no pixel of the window.
-    """
-    classes = common_classes(query, window)
-    if not classes:
-        return -1.0
-    half = 0.5 * math.hypot(*query.frame.extent_m) + 1.0
-    layers, known, frame = class_canvas(window, classes, (pose.x - half, pose.y - half,
-                                                        pose.x + half, pose.y + half),
-                                      window.frame.resolution)
-    return canvas_ncc(query, layers, frame, pose, classes, known)

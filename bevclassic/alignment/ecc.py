@@ -25,9 +25,10 @@ from ..geometry import CV_FROM_CONTINUOUS, Pose2D, angle_diff, pixel_transform
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
+from ..ncc import ncc_at
 from ..stages import Alignment, Candidate
 from ._render import ecc_channels
-from ._search import (canvas_ncc, class_canvas, common_classes, pose_from_transform,
+from ._search import (class_canvas, common_classes, pose_from_transform,
                       query_to_window_transform)
 from .correlation import CONFIDENCE_THRESHOLD, CorrelationAligner
 
@@ -107,8 +108,8 @@ class EccAligner:
         turn = math.degrees(abs(angle_diff(pose.yaw, seed.yaw)))
         if turn > cfg.max_rotation_deg:
             return seed, f"ECC turned {turn:.2f} deg (> max_rotation_deg {cfg.max_rotation_deg:g})"
-        s0 = canvas_ncc(query, layers, frame, seed, classes)
-        s1 = canvas_ncc(query, layers, frame, pose, classes)
+        s0 = ncc_at(query, layers, frame, seed, classes)
+        s1 = ncc_at(query, layers, frame, pose, classes)
         if s1 < s0 - cfg.max_ncc_loss:
             return seed, f"ECC lowered the NCC from {s0:.4f} to {s1:.4f}"
         return pose, "refined"
