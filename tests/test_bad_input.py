@@ -659,16 +659,19 @@ def test_resume_localizes_again_the_samples_that_changed_since_their_prediction(
     assert "0 localized now, 4 resumed" in capsys.readouterr().out
 
 
+# CorruptionLevel.from_file reads a level file with config.from_mapping (as a preset file): "0.5" is the
+# number 0.5 and "no" false there, as everywhere in the configs; the messages name the file and the field
 @pytest.mark.parametrize("override,fragment", [
-    ({"marking_drop": "0.5"}, "marking_drop must be a number in [0, 1], got '0.5'"),  # was a '<=' TypeError
-    ({"occlusion_sectors": [3, 1]}, "occlusion_sectors must be [low, high] with 0 <= low <= high"),  # traceback
-    ({"spurious_radius_m": 5}, "spurious_radius_m must be [low, high]"),                 # traceback
-    ({"occlusion_blob_m": [5, -1]}, "occlusion_blob_m must be [low, high]"),             # traceback
-    ({"ego_footprint": "no"}, "ego_footprint must be true or false, got 'no'"),        # "no" was true
-    ({"morph_px": -3}, "morph_px must be a whole number >= 0, got -3"),                 # taken silently
-    ({"morph_px": 1.5}, "morph_px must be a whole number >= 0, got 1.5"),
-    ({"marking_piece_m": 0}, "marking_piece_m must be a positive number, got 0"),
-    ({"jitter_scale_px": 0}, "jitter_scale_px must be a positive number, got 0"),
+    ({"marking_drop": "half"}, "level.json.marking_drop: expected a number, got 'half'"),  # was a '<=' TypeError
+    ({"marking_drop": 1.5}, "level.json.marking_drop: 1.5 is out of range (allowed: in [0, 1])"),
+    ({"occlusion_sectors": [3, 1]}, "occlusion_sectors: [low, high] needs low <= high, got [3, 1]"),  # traceback
+    ({"spurious_radius_m": 5}, "level.json.spurious_radius_m: expected a list, got 5"),  # traceback
+    ({"occlusion_blob_m": [5, -1]}, "level.json.occlusion_blob_m[1]: -1.0 is out of range"),  # traceback
+    ({"ego_footprint": "maybe"}, "level.json.ego_footprint: expected true/false, got 'maybe'"),  # was true
+    ({"morph_px": -3}, "level.json.morph_px: -3 is out of range (allowed: in [0, 100])"),  # taken silently
+    ({"morph_px": 1.5}, "level.json.morph_px: expected an integer, got 1.5"),
+    ({"marking_piece_m": 0}, "level.json.marking_piece_m: 0.0 is out of range (allowed: in (0, inf]"),
+    ({"jitter_scale_px": 0}, "level.json.jitter_scale_px: 0.0 is out of range (allowed: in (0, inf]"),
 ], ids=lambda v: next(iter(v)) if isinstance(v, dict) else None)
 def test_synth_level_file_fields_are_checked_by_name(tmp_path, capsys, override, fragment):
     level = tmp_path / "level.json"

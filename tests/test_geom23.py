@@ -184,3 +184,57 @@ def test_descriptor_cells_mode_puts_each_candidate_at_its_cells_centre_on_a_rect
     for c in res.candidates:
         # before: row r was described and placed at y1 - 25 - 100 r (off the window from row 3 on)
         assert np.allclose(c.pose.xy, grid.cell_center(*c.cell)), (c.cell, c.pose)
+
+
+# --- 19: CorruptionLevel: one validation mechanism, the level file read by the library --------
+
+def test_level_from_file_is_its_base_with_the_files_fields(tmp_path):
+    import dataclasses
+    import json
+
+    from bevclassic.synth.corrupt import LEVELS, CorruptionLevel
+
+    f = tmp_path / "wet.json"
+    f.write_text(json.dumps({"base": "hard", "marking_drop": 0.5, "occlusion_sectors": [0, 3]}))
+    lv = CorruptionLevel.from_file(f)  # before: only the CLI could read a level file
+    assert lv == dataclasses.replace(LEVELS["hard"], name="wet", marking_drop=0.5, occlusion_sectors=(0, 3))
+    assert isinstance(lv.occlusion_sectors, tuple) and isinstance(lv.occlusion_sectors[0], int)
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ({"marking_drop": 1.5}, "wet.json.marking_drop: 1.5 is out of range"),
+    ({"small_area_drop": "lots"}, "wet.json.small_area_drop: expected a number"),
+    ({"occlusion_start_m": [9.0, 2.0]}, "occlusion_start_m: [low, high] needs low <= high"),
+    ({"range_m": -1}, "wet.json.range_m: -1.0 is out of range"),
+    ({"marking_drp": 0.1}, "wet.json: unknown key 'marking_drp'; did you mean 'marking_drop'?"),
+    ({"base": "wet"}, "wet.json: key 'base' must be one of"),
+])
+def test_level_file_errors_name_the_file_and_the_field(tmp_path, override, fragment):
+    import json
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.synth.corrupt import CorruptionLevel
+
+    f = tmp_path / "wet.json"
+    f.write_text(json.dumps({"base": "noisy", **override}))
+    with pytest.raises(ConfigError) as e:
+        CorruptionLevel.from_file(f)
+    assert fragment in str(e.value) and str(tmp_path) in str(e.value)
+
+
+def test_level_fields_are_config_options_checked_by_check_options():
+    import math
+
+    from bevclassic.config import option_range
+    from bevclassic.errors import ConfigError
+    from bevclassic.synth.corrupt import LEVELS, MAX_KERNEL_PX, CorruptionLevel
+
+    f = {x.name: x for x in __import__("dataclasses").fields(CorruptionLevel)}
+    assert 1.0 in option_range(f["marking_drop"]) and 1.01 not in option_range(f["marking_drop"])
+    assert MAX_KERNEL_PX in option_range(f["morph_px"]) and MAX_KERNEL_PX + 1 not in option_range(f["morph_px"])
+    assert math.inf in option_range(f["range_m"]) and 0.0 not in option_range(f["range_m"])  # inf: unlimited
+    assert LEVELS["clean"].range_m == math.inf
+    with pytest.raises(ConfigError, match=r"level 'x'\.smear_px: 101 is out of range"):
+        CorruptionLevel("x", smear_px=101)
+    with pytest.raises(ConfigError, match=r"level 'x'\.ego_footprint: expected true or false, got 'no'"):
+        CorruptionLevel("x", ego_footprint="no")

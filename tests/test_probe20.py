@@ -288,15 +288,15 @@ def test_validate_warns_of_history_frames_that_cannot_overlap_the_query(tmp_path
 
 # --- synth --level: kernel radii and shape counts are bounded ---------------------------------------------------
 @pytest.mark.parametrize("field, value, message", [
-    # a cv2.error traceback asking 34 GB for one kernel
-    ("morph_px", 100000, "morph_px must be at most 100 px (at 0.5 m/px), got 100000"),
-    ("smear_px", 100000, "smear_px must be at most 100 px (at 0.5 m/px), got 100000"),
+    # a cv2.error traceback asking 34 GB for one kernel (radii in px at 0.5 m/px)
+    ("morph_px", 100000, ".morph_px: 100000 is out of range (allowed: in [0, 100])"),
+    ("smear_px", 100000, ".smear_px: 100000 is out of range (allowed: in [0, 100])"),
     # each ran past a minute for one sample (a Poisson mean of 1e9 shapes drawn one by one)
-    ("spurious_blobs", 1e9, "spurious_blobs must be at most 1000 (a mean count per query), got 1000000000.0"),
-    ("false_dashes", 1e9, "false_dashes must be at most 1000 (a mean count per query), got 1000000000.0"),
-    ("erase_blobs", 1e9, "erase_blobs must be at most 1000 (a mean count per query), got 1000000000.0"),
-    ("occlusion_blobs", 1e8, "occlusion_blobs must be at most 1000 (a mean count per query), got 100000000.0"),
-    ("occlusion_sectors", [10 ** 6, 10 ** 6], "occlusion_sectors must be at most 1000 a query, got (1000000, 1000000)"),
+    ("spurious_blobs", 1e9, ".spurious_blobs: 1000000000.0 is out of range (allowed: in [0, 1000])"),
+    ("false_dashes", 1e9, ".false_dashes: 1000000000.0 is out of range (allowed: in [0, 1000])"),
+    ("erase_blobs", 1e9, ".erase_blobs: 1000000000.0 is out of range (allowed: in [0, 1000])"),
+    ("occlusion_blobs", 1e8, ".occlusion_blobs: 100000000.0 is out of range (allowed: in [0, 1000])"),
+    ("occlusion_sectors", [10 ** 6, 10 ** 6], ".occlusion_sectors[0]: 1000000 is out of range (allowed: in [0, 1000])"),
 ])
 def test_synth_level_file_sizes_are_refused_up_front(tmp_path, capsys, field, value, message):
     from bevclassic.cli import main
@@ -307,7 +307,7 @@ def test_synth_level_file_sizes_are_refused_up_front(tmp_path, capsys, field, va
     with pytest.raises(SystemExit) as e:
         main(["synth", "--out", str(out), "--samples", "1", "--level", str(level), "-q"])
     assert e.value.code == 2
-    assert f"{level}: {message}" in capsys.readouterr().err and not out.exists()
+    assert f"{level}{message}" in capsys.readouterr().err and not out.exists()  # the file and the field
 
 
 def test_synth_level_at_its_bounds_in_rain_is_drawn():

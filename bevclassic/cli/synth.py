@@ -29,39 +29,19 @@ def _sensors(text: str) -> tuple[str, ...]:
 
 def _level(text: str):
     """A built-in level name, or a JSON file overriding fields of one ("base")."""
-    import dataclasses
     from pathlib import Path
 
+    from ..errors import ConfigError
     from ..synth.corrupt import LEVELS, CorruptionLevel
 
     if text in LEVELS:
         return text
-    path = Path(text)
-    if not path.is_file():
+    if not Path(text).is_file():
         raise argparse.ArgumentTypeError(f"{text!r} is neither a level ({', '.join(LEVELS)}) nor a JSON file")
-    from ..config import load_config_json
-    from ..errors import ConfigError
-
     try:  # argparse says only "invalid _level value" of a ValueError: the reason, as for a preset file
-        d = load_config_json(path)
+        return CorruptionLevel.from_file(text)
     except ConfigError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
-    if not isinstance(d, dict):
-        raise argparse.ArgumentTypeError(f"{path}: expected a JSON object of CorruptionLevel fields")
-    base = d.pop("base", "noisy")
-    if base not in LEVELS:
-        raise argparse.ArgumentTypeError(f"{path}: key 'base' must be one of {', '.join(LEVELS)}, got {base!r}")
-    fields = {f.name: f for f in dataclasses.fields(CorruptionLevel)}
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise argparse.ArgumentTypeError(f"{path}: unknown key(s) {', '.join(unknown)}; known: "
-                                         f"{', '.join(sorted(fields))}")
-    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-    d.setdefault("name", path.stem)
-    try:
-        return dataclasses.replace(LEVELS[base], **d)
-    except (TypeError, ValueError) as e:
-        raise argparse.ArgumentTypeError(f"{path}: {e}") from None
 
 
 def add_arguments(p):

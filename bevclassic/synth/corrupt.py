@@ -55,7 +55,8 @@ ego footprint invalid     no        yes               yes
 Pixel parameters (``jitter_px``, ``jitter_scale_px``, ``morph_px``,
 ``small_area_px``, ``smear_px``) are defined at 0.5 m/px and scaled to the query's
 resolution. Levels are frozen :class:`CorruptionLevel` dataclasses; make your own with
-``dataclasses.replace(LEVELS["noisy"], marking_drop=0.5)``. :func:`for_context`
+``dataclasses.replace(LEVELS["noisy"], marking_drop=0.5)``, or read one from a JSON file of
+fields over a built-in level with :meth:`CorruptionLevel.from_file`. :func:`for_context`
 derives the level used at night (markings seen 25 % less far, 10 % more dropped) and
 in rain (50 % more spurious blobs, 20 % more jitter, 10 % less range); ``clean`` is
 never changed.
@@ -63,10 +64,13 @@ never changed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+import typing
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from ..config import Range, check_options, from_mapping, load_config_json, option, to_mapping
+from ..errors import ConfigError
 from ..raster import MARKING_CLASSES, BEVRaster
 
 __all__ = ["CorruptionLevel", "LEVELS", "corrupt", "for_context", "AREA_CLASSES", "MARKING_CLASSES"]
@@ -79,82 +83,89 @@ MAX_KERNEL_PX = 100
 MAX_SHAPES = 1000.0
 
 
+class _PositiveOrUnlimited(Range):
+    """``> 0``, infinity included (``inf``: unlimited, as the clean level's ranges)."""
+
+    def __contains__(self, v) -> bool:
+        return v == math.inf or super().__contains__(v)
+
+    def __str__(self) -> str:
+        return "in (0, inf], inf: unlimited"
+
+
+_UNLIMITED = _PositiveOrUnlimited(0.0, lo_open=True)
+#: the Python types a level's field may hold, by annotation (a level file's values are converted by
+#: config.from_mapping first, so a file's "0.5" or "no" is its number or false)
+_KINDS = {float: (int, float), int: int, bool: bool, str: str}
+
+
 @dataclass(frozen=True)
 class CorruptionLevel:
-    """Parameters of one corruption level (see the module docstring for their meaning)."""
+    """Parameters of one corruption level (see the module docstring for their meaning).
+
+    Every number is range-checked on construction (``config.check_options``); a level file is read by
+    :meth:`from_file`."""
 
     name: str
-    jitter_px: float = 0.0
-    jitter_scale_px: float = 6.0
-    morph_px: int = 0
-    marking_drop: float = 0.0
-    marking_piece_m: float = 8.0
-    small_area_px: int = 0
-    small_area_drop: float = 0.0
-    marking_range_m: float = math.inf
-    spurious_blobs: float = 0.0
-    spurious_radius_m: tuple[float, float] = (1.0, 3.0)
-    false_dashes: float = 0.0
-    erase_blobs: float = 0.0
-    smear_px: int = 0
-    range_m: float = math.inf
-    range_wobble: float = 0.0
-    occlusion_sectors: tuple[int, int] = (0, 0)
-    occlusion_sector_deg: tuple[float, float] = (8.0, 25.0)
-    occlusion_start_m: tuple[float, float] = (6.0, 25.0)
-    occlusion_blobs: float = 0.0
-    occlusion_blob_m: tuple[float, float] = (2.0, 5.0)
+    jitter_px: float = option(0.0, ge=0)
+    jitter_scale_px: float = option(6.0, metadata={"range": _UNLIMITED})
+    morph_px: int = option(0, ge=0, le=MAX_KERNEL_PX)
+    marking_drop: float = option(0.0, ge=0, le=1)
+    marking_piece_m: float = option(8.0, metadata={"range": _UNLIMITED})
+    small_area_px: int = option(0, ge=0)
+    small_area_drop: float = option(0.0, ge=0, le=1)
+    marking_range_m: float = option(math.inf, metadata={"range": _UNLIMITED})
+    spurious_blobs: float = option(0.0, ge=0, le=MAX_SHAPES)
+    spurious_radius_m: tuple[float, float] = option((1.0, 3.0), ge=0)
+    false_dashes: float = option(0.0, ge=0, le=MAX_SHAPES)
+    erase_blobs: float = option(0.0, ge=0, le=MAX_SHAPES)
+    smear_px: int = option(0, ge=0, le=MAX_KERNEL_PX)
+    range_m: float = option(math.inf, metadata={"range": _UNLIMITED})
+    range_wobble: float = option(0.0, ge=0)
+    occlusion_sectors: tuple[int, int] = option((0, 0), ge=0, le=MAX_SHAPES)
+    occlusion_sector_deg: tuple[float, float] = option((8.0, 25.0), ge=0)
+    occlusion_start_m: tuple[float, float] = option((6.0, 25.0), ge=0)
+    occlusion_blobs: float = option(0.0, ge=0, le=MAX_SHAPES)
+    occlusion_blob_m: tuple[float, float] = option((2.0, 5.0), ge=0)
     ego_footprint: bool = False
 
     def __post_init__(self):
-        # every field by name: a level file's "0.5" or "no" must not become a traceback or true
-        def number(name):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
-                raise ValueError(f"{name} must be a number, got {v!r}")
-            return v
+        # types first (a level built in Python skips from_mapping's conversion): a "0.5" or "no" must not
+        # become a traceback or true; then every range (kernels and shape counts bounded: morph_px=100000
+        # was a cv2.error asking 34 GB, a mean of 1e9 blobs ran past any patience)
+        where = f"level {self.name!r}" if isinstance(self.name, str) else "level"
+        hints = typing.get_type_hints(CorruptionLevel)
+        for f in fields(self):
+            v, tp = getattr(self, f.name), hints[f.name]
+            pair = typing.get_origin(tp) is tuple
+            kind = _KINDS[typing.get_args(tp)[0] if pair else tp]
+            items = v if pair and isinstance(v, tuple) and len(v) == 2 else None if pair else (v,)
+            if items is None or not all(isinstance(x, kind) and (tp is bool or not isinstance(x, bool))
+                                        for x in items):
+                want = ("a [low, high] pair of " if pair else "") + {bool: "true or false", str: "a string",
+                                                                     int: "whole numbers" if pair else "a whole number",
+                                                                     }.get(kind, "numbers" if pair else "a number")
+                raise ConfigError(f"{where}.{f.name}: expected {want}, got {v!r}")
+            if pair and not v[0] <= v[1]:
+                raise ConfigError(f"{where}.{f.name}: [low, high] needs low <= high, got {list(v)}")
+        check_options(self, where)
 
-        if not isinstance(self.name, str):
-            raise ValueError(f"name must be a string, got {self.name!r}")
-        for name in ("marking_drop", "small_area_drop"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must be a number in [0, 1], got {v!r}")
-        for name in ("jitter_px", "spurious_blobs", "false_dashes", "erase_blobs", "occlusion_blobs",
-                     "range_wobble"):
-            if number(name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("jitter_scale_px", "marking_piece_m", "range_m", "marking_range_m"):  # inf: unlimited
-            if number(name) <= 0:
-                raise ValueError(f"{name} must be a positive number, got {getattr(self, name)!r}")
-        for name in ("morph_px", "small_area_px", "smear_px"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"{name} must be a whole number >= 0, got {v!r}")
-        # a kernel of that radius, and that many shapes drawn per query: morph_px=100000 was a cv2.error
-        # traceback asking 34 GB, a mean of 1e9 blobs / dashes / sectors ran past any patience
-        for name in ("morph_px", "smear_px"):
-            if getattr(self, name) > MAX_KERNEL_PX:
-                raise ValueError(f"{name} must be at most {MAX_KERNEL_PX} px (at 0.5 m/px), "
-                                 f"got {getattr(self, name)!r}")
-        for name in ("spurious_blobs", "false_dashes", "erase_blobs", "occlusion_blobs"):
-            if getattr(self, name) > MAX_SHAPES:
-                raise ValueError(f"{name} must be at most {MAX_SHAPES:g} (a mean count per query), "
-                                 f"got {getattr(self, name)!r}")
-        for name in ("spurious_radius_m", "occlusion_sectors", "occlusion_sector_deg", "occlusion_start_m",
-                     "occlusion_blob_m"):
-            v = getattr(self, name)
-            kind = int if name == "occlusion_sectors" else (int, float)
-            if (not isinstance(v, (tuple, list)) or len(v) != 2
-                    or not all(isinstance(x, kind) and not isinstance(x, bool) and math.isfinite(x) for x in v)
-                    or not 0 <= v[0] <= v[1]):
-                raise ValueError(f"{name} must be [low, high] with 0 <= low <= high"
-                                 f"{' (whole numbers)' if kind is int else ''}, got {v!r}")
-        if self.occlusion_sectors[1] > MAX_SHAPES:
-            raise ValueError(f"occlusion_sectors must be at most {MAX_SHAPES:g} a query, "
-                             f"got {self.occlusion_sectors!r}")
-        if not isinstance(self.ego_footprint, bool):
-            raise ValueError(f"ego_footprint must be true or false, got {self.ego_footprint!r}")
+    @classmethod
+    def from_file(cls, path) -> "CorruptionLevel":
+        """A level from a JSON file of its fields over a built-in level, ``"base"`` (default ``noisy``);
+        ``name`` defaults to the file's stem. ConfigError naming the file (and the line, or the field)."""
+        from pathlib import Path
+
+        path = Path(path)
+        d = load_config_json(path)
+        if not isinstance(d, dict):
+            raise ConfigError(f"{path}: expected a JSON object of CorruptionLevel fields")
+        d = dict(d)
+        base = d.pop("base", "noisy")
+        if not isinstance(base, str) or base not in LEVELS:
+            raise ConfigError(f"{path}: key 'base' must be one of {', '.join(LEVELS)}, got {base!r}")
+        d.setdefault("name", path.stem)
+        return from_mapping(cls, {**to_mapping(LEVELS[base]), **d}, where=str(path))
 
     @property
     def is_clean(self) -> bool:
