@@ -30,7 +30,7 @@ __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
     "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
     "RasterTooLargeError", "check_raster_size", "max_raster_mb", "set_max_raster_mb", "MAX_RASTER_ENV",
-    "DEFAULT_MAX_RASTER_MB", "positive_finite", "DRAW_SHIFT", "fill_polygons", "draw_polylines", "fill_disc",
+    "DEFAULT_MAX_RASTER_MB", "positive_finite", "downsample", "DRAW_SHIFT", "fill_polygons", "draw_polylines", "fill_disc",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.
@@ -378,6 +378,26 @@ def write_image(path: str | Path, image: np.ndarray, params: Sequence[int] = ())
 def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
     """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
     write_image(path, encode_bitmask(layers))
+
+
+# --- the one block-mean downsampler ----------------------------------------------------------
+def downsample(a: np.ndarray, f) -> np.ndarray:
+    """Mean over ``f x f`` blocks (or ``(fy, fx)``) of the last two axes, float32; their sizes must divide by
+    the factor. (The aligners' ``alignment._search.area_resize`` resamples to any shape, cv2's INTER_AREA.)"""
+    fy, fx = (f, f) if isinstance(f, (int, np.integer)) else (int(f[0]), int(f[1]))
+    a = np.asarray(a, np.float32)
+    if fy == fx == 1:
+        return a
+    h, w = a.shape[-2:]
+    if h % fy or w % fx:
+        raise ValueError(f"shape {(h, w)} does not divide by {(fy, fx) if fy != fx else fy}")
+    out = np.zeros(a.shape[:-2] + (h // fy, w // fx), np.float32)
+    # fy*fx strided adds are several times faster than reshape(...).mean(axis=(-3, -1))
+    for di in range(fy):
+        for dj in range(fx):
+            out += a[..., di::fy, dj::fx]
+    out *= 1.0 / (fy * fx)
+    return out
 
 
 # --- world shapes drawn on a canvas (the synthetic town and the vector-map rasterizer) --------

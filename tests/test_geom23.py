@@ -238,3 +238,14 @@ def test_level_fields_are_config_options_checked_by_check_options():
         CorruptionLevel("x", smear_px=101)
     with pytest.raises(ConfigError, match=r"level 'x'\.ego_footprint: expected true or false, got 'no'"):
         CorruptionLevel("x", ego_footprint="no")
+
+
+def test_downsample_is_the_block_mean_and_refuses_a_ragged_shape():
+    from bevclassic.raster import downsample
+
+    a = np.arange(2 * 6 * 8, dtype=np.float32).reshape(2, 6, 8)
+    want = a.reshape(2, 3, 2, 4, 2).mean(axis=(2, 4))
+    assert np.allclose(downsample(a, 2), want) and downsample(a, 1) is not None
+    assert np.allclose(downsample(a, (3, 4)), a.reshape(2, 2, 3, 2, 4).mean(axis=(2, 4)))
+    with pytest.raises(ValueError, match="does not divide by 3"):
+        downsample(a, 3)

@@ -30,6 +30,8 @@ def _area_resize(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if (th, tw) == (h, w):
         return stack.astype(np.float32, copy=False)
     if h % th == 0 and w % tw == 0:
+        # not raster.downsample: its strided adds sum in another order (up to 2e-7 apart on soft queries),
+        # and the trained models were fitted on these inputs
         return stack.reshape(c, th, h // th, tw, w // tw).mean(axis=(2, 4), dtype=np.float32)
     import cv2
 

@@ -22,9 +22,9 @@ import numpy as np
 
 from ..errors import ConfigError, InputError
 from ..geometry import EgoFrame, MapFrame, grid_steps, rotated_stack
-from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
+from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster, downsample
 
-__all__ = ["ChannelSpec", "parse_channels", "channel_stack", "block_mean", "MapCanvas",
+__all__ = ["ChannelSpec", "parse_channels", "channel_stack", "MapCanvas",
            "map_canvas", "QueryPyramid", "query_pyramid", "channel_variance", "channel_structure_m2",
            "active_channels", "support_groups",
            "apply_support", "MARKING_CLASSES", "templates", "disc_mask",
@@ -125,23 +125,6 @@ def channel_stack(layers: np.ndarray, classes: Sequence[str], specs: Sequence[Ch
     return out
 
 
-def block_mean(a: np.ndarray, f: int) -> np.ndarray:
-    """Mean over ``f x f`` blocks of the last two axes (their sizes must divide by ``f``)."""
-    a = np.asarray(a, np.float32)
-    if f == 1:
-        return a
-    h, w = a.shape[-2:]
-    if h % f or w % f:
-        raise ValueError(f"shape {(h, w)} does not divide by {f}")
-    out = np.zeros(a.shape[:-2] + (h // f, w // f), np.float32)
-    # f*f strided adds are several times faster than reshape(...).mean(axis=(-3, -1))
-    for di in range(f):
-        for dj in range(f):
-            out += a[..., di::f, dj::f]
-    out *= 1.0 / (f * f)
-    return out
-
-
 def block_factor(coarse: float, fine: float, what: str) -> int:
     """How many ``fine`` pixels a ``coarse`` one averages; InputError when ``coarse`` is no whole multiple of
     ``fine`` (the map and query canvases, and the preflight that checks a dataset's maps before any work)."""
@@ -230,7 +213,7 @@ def map_canvas(window: MapRaster, window_bounds: Sequence[float], specs: Sequenc
         b0 = a0 + r_off - R0 * f
         buf[:-1, b0:b0 + a1 - a0, c0:c1] = feats[:, a0 - h0:a1 - h0, c0 - c_off:c1 - c_off]
         buf[-1, b0:b0 + a1 - a0, c0:c1] = 1.0
-        out[:, R0:R1] = block_mean(buf, f)
+        out[:, R0:R1] = downsample(buf, f)
     return MapCanvas(out[:-1], frame, pad, out[-1])
 
 
@@ -261,7 +244,7 @@ def query_pyramid(query: BEVRaster, specs: Sequence[ChannelSpec], *, resolutions
     valid = query.valid.astype(np.float32)
     feats = channel_stack(query.layers, query.classes, specs, resolution=query.resolution,
                           edge_sigma_m=edge_sigma_m, valid=query.valid) * valid
-    return tuple(QueryPyramid(block_mean(feats, f), block_mean(valid, f), EgoFrame((h // f, w // f), r))
+    return tuple(QueryPyramid(downsample(feats, f), downsample(valid, f), EgoFrame((h // f, w // f), r))
                  for r, f in zip(resolutions, factors))
 
 
@@ -367,7 +350,7 @@ def templates(q: QueryPyramid, yaws: Sequence[float], *, resolution: float, size
     warped = rotated_stack(np.concatenate([q.values, q.weight[None]], 0), uniq,
                            dst_pixel_from_world=tframe.pixel_from_world(), src_pixel_from_ego=q.frame.pixel_from_ego(),
                            dst_shape=tframe.shape)
-    warped = block_mean(warped, s)
+    warped = downsample(warped, s)
     disc = disc_mask(size, resolution, radius_m)
     vals = warped[:, :-1] * disc
     wts = warped[:, -1] * disc
