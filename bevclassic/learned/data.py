@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D, grid_steps, pixel_transform, warp_layers
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
+from ..retrieval._features import block_factor
 
 __all__ = ["query_input", "map_input", "downsample_map", "cell_targets", "Example",
            "random_window", "augment", "classes_problem"]
@@ -89,11 +90,7 @@ def downsample_map(window: MapRaster, resolution: float) -> tuple[np.ndarray, Ma
     stack : (len(classes) + 1, h, w) float32; last channel all ones (maps are fully known).
     frame : the MapFrame of ``stack``.
     """
-    k = resolution / window.resolution
-    if abs(k - round(k)) > 1e-6 or round(k) < 1:
-        raise InputError(f"model resolution {resolution} m/px is not a whole multiple of the map "
-                         f"resolution {window.resolution} m/px")
-    k = int(round(k))
+    k = block_factor(resolution, window.resolution, "model resolution (over the map's)")
     H, W = window.frame.shape
     h, w = H // k, W // k
     if h < 1 or w < 1:
