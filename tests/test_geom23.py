@@ -249,3 +249,11 @@ def test_downsample_is_the_block_mean_and_refuses_a_ragged_shape():
     assert np.allclose(downsample(a, (3, 4)), a.reshape(2, 2, 3, 2, 4).mean(axis=(2, 4)))
     with pytest.raises(ValueError, match="does not divide by 3"):
         downsample(a, 3)
+
+
+def test_lookup_of_one_point_is_a_scalar():
+    f = MapFrame((0.0, 0.0, 3.0, 2.0), 1.0)
+    g = np.array([[True, False, True], [False, True, False]])
+    got = [bool(f.lookup(g, np.array(p), False)) for p in ([0.5, 1.5], [1.5, 1.5], [-1.0, 0.0], [1.5, 0.5], [3.0, 0.5])]
+    assert got == [True, False, False, True, False]
+    assert f.lookup(g, np.array([0.5, 1.5]), False).shape == ()

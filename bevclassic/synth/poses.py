@@ -39,9 +39,7 @@ def _inside(town: Town, xy, margin: float = 0.0) -> bool:
 
 
 def _on_drivable(town: Town, xy) -> bool:
-    r, c = town.frame.rowcol(np.asarray(xy, float))
-    H, W = town.frame.shape
-    return bool(0 <= r < H and 0 <= c < W and town.map.layer("drivable_area")[r, c])
+    return bool(town.frame.lookup(town.map.layer("drivable_area"), np.asarray(xy, float), False))
 
 
 def sample_drive_pose(town: Town, rng: np.random.Generator, *, heading_noise_deg: float = 2.0,
