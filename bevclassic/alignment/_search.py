@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform
+from ..geometry import EgoFrame, MapFrame, Pose2D, grid_steps, pixel_transform
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
@@ -220,7 +220,7 @@ def rotated_canvas_frame(qframe: EgoFrame, radius_m: float | None = None) -> Map
     h, w = qframe.shape
     full = 0.5 * math.hypot(h, w) * qframe.resolution
     radius = full if radius_m is None else min(float(radius_m), full)
-    half_px = max(1, int(math.ceil(radius / qframe.resolution - 1e-6)))
+    half_px = max(1, grid_steps(radius, 0.0, qframe.resolution, "up"))
     half = half_px * qframe.resolution
     return MapFrame((-half, -half, half, half), qframe.resolution)
 
