@@ -257,3 +257,19 @@ def test_lookup_of_one_point_is_a_scalar():
     got = [bool(f.lookup(g, np.array(p), False)) for p in ([0.5, 1.5], [1.5, 1.5], [-1.0, 0.0], [1.5, 0.5], [3.0, 0.5])]
     assert got == [True, False, False, True, False]
     assert f.lookup(g, np.array([0.5, 1.5]), False).shape == ()
+
+
+def test_level_pairs_from_python_lists_become_tuples_and_bad_types_are_named():
+    import dataclasses
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.synth.corrupt import LEVELS, CorruptionLevel
+
+    lv = dataclasses.replace(LEVELS["noisy"], name="l", spurious_radius_m=[1, 2])
+    assert lv.spurious_radius_m == (1, 2) and isinstance(hash(lv), int)
+    for kw, msg in ((dict(morph_px=True), "morph_px: expected a whole number, got True"),
+                    (dict(occlusion_sectors=(0.5, 2)), "occlusion_sectors: expected a [low, high] pair of whole"),
+                    (dict(spurious_radius_m=(1.0, 2.0, 3.0)), "spurious_radius_m: expected a [low, high] pair"),
+                    (dict(name=None), "level.name: expected a string")):
+        with pytest.raises(ConfigError, match=__import__("re").escape(msg)):
+            CorruptionLevel(**{"name": "x", **kw})

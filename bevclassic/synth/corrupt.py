@@ -94,9 +94,15 @@ class _PositiveOrUnlimited(Range):
 
 
 _UNLIMITED = _PositiveOrUnlimited(0.0, lo_open=True)
-#: the Python types a level's field may hold, by annotation (a level file's values are converted by
-#: config.from_mapping first, so a file's "0.5" or "no" is its number or false)
-_KINDS = {float: (int, float), int: int, bool: bool, str: str}
+#: what a level's field of each annotation holds (a level file's values are converted by config.from_mapping
+#: first, so a file's "0.5" or "no" is its number or false)
+_WANT = {float: "a number", int: "a whole number", bool: "true or false", str: "a string"}
+
+
+def _is(v, tp) -> bool:
+    if tp is bool or tp is str:
+        return isinstance(v, tp)
+    return isinstance(v, (int, float) if tp is float else int) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -137,17 +143,16 @@ class CorruptionLevel:
         hints = typing.get_type_hints(CorruptionLevel)
         for f in fields(self):
             v, tp = getattr(self, f.name), hints[f.name]
-            pair = typing.get_origin(tp) is tuple
-            kind = _KINDS[typing.get_args(tp)[0] if pair else tp]
-            items = v if pair and isinstance(v, tuple) and len(v) == 2 else None if pair else (v,)
-            if items is None or not all(isinstance(x, kind) and (tp is bool or not isinstance(x, bool))
-                                        for x in items):
-                want = ("a [low, high] pair of " if pair else "") + {bool: "true or false", str: "a string",
-                                                                     int: "whole numbers" if pair else "a whole number",
-                                                                     }.get(kind, "numbers" if pair else "a number")
-                raise ConfigError(f"{where}.{f.name}: expected {want}, got {v!r}")
-            if pair and not v[0] <= v[1]:
-                raise ConfigError(f"{where}.{f.name}: [low, high] needs low <= high, got {list(v)}")
+            if typing.get_origin(tp) is tuple:  # a [low, high] pair
+                kind = typing.get_args(tp)[0]
+                if not (isinstance(v, (tuple, list)) and len(v) == 2 and all(_is(x, kind) for x in v)):
+                    raise ConfigError(f"{where}.{f.name}: expected a [low, high] pair of "
+                                      f"{'whole numbers' if kind is int else 'numbers'}, got {v!r}")
+                if not v[0] <= v[1]:
+                    raise ConfigError(f"{where}.{f.name}: [low, high] needs low <= high, got {list(v)}")
+                object.__setattr__(self, f.name, tuple(v))  # a list from Python code: hashable as the rest
+            elif not _is(v, tp):
+                raise ConfigError(f"{where}.{f.name}: expected {_WANT[tp]}, got {v!r}")
         check_options(self, where)
 
     @classmethod
