@@ -13,8 +13,10 @@ Conventions (``docs`` of the dataset format, version 1):
   points to row 0 and ego +y (left) to column 0: ``u = W/2 - y / res``,
   ``v = H/2 - x / res``.
 
-OpenCV puts integer coordinates on pixel *centres*; :func:`warp_layers` is the only
-place that converts between the two conventions.
+OpenCV puts integer coordinates on pixel *centres*: :data:`CV_FROM_CONTINUOUS` converts a
+pixel transform (:func:`warp_layers`, :func:`rotated_stack`), :func:`cv_from_continuous` points
+(and the frames' ``to_cv`` / ``cv_fixed`` world or ego points, for drawing); no other code
+subtracts the half pixel.
 """
 from __future__ import annotations
 
@@ -29,12 +31,17 @@ from .errors import InputError
 
 __all__ = [
     "Pose2D", "MapFrame", "EgoFrame", "wrap_angle", "angle_diff", "warp_layers",
-    "pixel_transform", "CV_FROM_CONTINUOUS", "grid_steps", "SNAP_EPS", "rotated_stack",
+    "pixel_transform", "CV_FROM_CONTINUOUS", "cv_from_continuous", "grid_steps", "SNAP_EPS", "rotated_stack",
     "rigid_transform_problem", "intrinsics_problem", "QUERY_M",
 ]
 
 # continuous (corner) pixel coordinates -> OpenCV (centre) pixel coordinates
 CV_FROM_CONTINUOUS = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+
+
+def cv_from_continuous(uv) -> np.ndarray:
+    """Continuous pixel points (u, v) (..., 2) -> OpenCV's (integers on pixel centres), float."""
+    return np.asarray(uv, dtype=float) - 0.5
 
 
 #: the farthest a sensor sits from the ego origin, m (a vehicle is < 20 m long): a larger sensor -> ego
@@ -229,8 +236,49 @@ def grid_steps(value: float, origin: float, resolution: float, how: str) -> int:
     return int(_ROUNDING[how]((value - origin) / resolution))
 
 
+class _PixelGrid:
+    """Point -> pixel lookups shared by :class:`MapFrame` (world points) and :class:`EgoFrame` (ego
+    points): each frame gives ``to_pixel`` and ``shape``."""
+
+    def rowcol(self, xy) -> np.ndarray:
+        """Integer (row, col) (..., 2) of the pixel holding each point (..., 2)."""
+        uv = self.to_pixel(xy)
+        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
+
+    def to_cv(self, xy) -> np.ndarray:
+        """Points (..., 2) -> OpenCV pixel coordinates (..., 2) float (see :func:`cv_from_continuous`)."""
+        return cv_from_continuous(self.to_pixel(xy))
+
+    def cv_fixed(self, xy, shift: int, offset: float = 0.0) -> np.ndarray:
+        """Points (..., 2) -> OpenCV fixed-point coordinates int32 with ``shift`` fractional bits (cv2's
+        drawing ``shift``), on a canvas padded by ``offset`` pixels on the top and left."""
+        uv = self.to_cv(xy)
+        if offset:
+            uv = uv + offset
+        return np.round(uv * (1 << shift)).astype(np.int32)
+
+    def flat_index(self, xy) -> tuple[np.ndarray, np.ndarray]:
+        """(flat pixel index ``row * W + col``, inside the canvas) of each point (..., 2); the index of
+        a point off the canvas is meaningless (mask it with ``inside``)."""
+        rc = self.rowcol(xy)
+        h, w = self.shape
+        r, c = rc[..., 0], rc[..., 1]
+        return r * w + c, (r >= 0) & (r < h) & (c >= 0) & (c < w)
+
+    def lookup(self, grid: np.ndarray, xy, fill=0) -> np.ndarray:
+        """``grid`` (H, W) on this frame at the pixel holding each point (..., 2) (nearest), ``fill``
+        off the canvas; the result has ``grid``'s dtype."""
+        grid = np.asarray(grid)
+        if grid.shape != self.shape:
+            raise ValueError(f"grid shape {grid.shape} != frame shape {self.shape}")
+        flat, inside = self.flat_index(xy)
+        out = np.full(inside.shape, fill, grid.dtype)
+        out[inside] = grid.reshape(-1)[flat[inside]]
+        return out
+
+
 @dataclass(frozen=True)
-class MapFrame:
+class MapFrame(_PixelGrid):
     """A north-up world canvas: world bounds plus resolution.
 
     Parameters
@@ -303,11 +351,6 @@ class MapFrame:
         x0, _, _, y1 = self.bounds
         return np.stack([x0 + uv[..., 0] * self.resolution, y1 - uv[..., 1] * self.resolution], -1)
 
-    def rowcol(self, xy) -> np.ndarray:
-        """Integer (row, col) of the pixel holding each world point (..., 2)."""
-        uv = self.to_pixel(xy)
-        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
-
     def pixel_center(self, row, col) -> np.ndarray:
         return self.to_world(np.stack([np.asarray(col) + 0.5, np.asarray(row) + 0.5], -1))
 
@@ -343,7 +386,7 @@ QUERY_M = 100.0
 
 
 @dataclass(frozen=True)
-class EgoFrame:
+class EgoFrame(_PixelGrid):
     """A forward-up, ego-centred canvas (the BEV query).
 
     Parameters
@@ -374,6 +417,13 @@ class EgoFrame:
         """(forward extent, lateral extent) in metres."""
         return (self.shape[0] * self.resolution, self.shape[1] * self.resolution)
 
+    def at(self, resolution: float) -> "EgoFrame":
+        """The same ego area at ``resolution``; ValueError when an extent is not a whole number of its
+        pixels (a 100 m query at 0.3 m/px would be 99.9 m or 100.2 m, a different area)."""
+        r = _check_res(resolution)
+        fh, fl = self.extent_m
+        return EgoFrame((_shape_of(fh, r, "forward"), _shape_of(fl, r, "lateral")), r)
+
     def pixel_from_ego(self) -> np.ndarray:
         """3x3 matrix: ego (x fwd, y left, 1) -> continuous pixel (u, v, 1)."""
         h, w = self.shape
@@ -389,10 +439,6 @@ class EgoFrame:
         uv = np.asarray(uv, dtype=float)
         h, w = self.shape
         return np.stack([(h / 2 - uv[..., 1]) * self.resolution, (w / 2 - uv[..., 0]) * self.resolution], -1)
-
-    def rowcol(self, xy) -> np.ndarray:
-        uv = self.to_pixel(xy)
-        return np.stack([np.floor(uv[..., 1]), np.floor(uv[..., 0])], -1).astype(int)
 
     def pixel_centers_ego(self) -> np.ndarray:
         """(H, W, 2) ego coordinates of every pixel centre."""

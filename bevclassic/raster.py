@@ -4,6 +4,14 @@ A raster is a class stack ``layers`` of shape (C, H, W) plus its class names and
 its canvas (:class:`~bevclassic.geometry.EgoFrame` for a BEV query,
 :class:`~bevclassic.geometry.MapFrame` for a base map). BEV rasters also carry a
 validity mask: pixels the sensors did not observe are *unknown*, not "no road".
+
+The map beyond a window is unknown too, and the two kinds of canvas the search cuts from a
+map say so in the way their consumer needs: the retrievers' feature canvas
+(``retrieval._features.map_canvas``) holds zeros there plus a validity channel, which the
+retrievers hand to the NCC kernels (:mod:`bevclassic.ncc`) as the map's known part; the
+aligners' class canvas (``alignment._search.class_canvas``) holds each class's mean over the
+known part, so OpenCV's unmasked correlations and ECC see no structure (no edge, no
+variance) there.
 """
 from __future__ import annotations
 
@@ -22,7 +30,7 @@ __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
     "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
     "RasterTooLargeError", "check_raster_size", "max_raster_mb", "set_max_raster_mb", "MAX_RASTER_ENV",
-    "DEFAULT_MAX_RASTER_MB", "positive_finite",
+    "DEFAULT_MAX_RASTER_MB", "positive_finite", "downsample", "DRAW_SHIFT", "fill_polygons", "draw_polylines", "fill_disc",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.
@@ -190,10 +198,11 @@ class BEVRaster:
         return BEVRaster(out, tuple(classes), self.frame, self.valid)
 
     def resampled(self, resolution: float, shape: tuple[int, int] | None = None) -> "BEVRaster":
-        """The same ego area at another resolution (linear for layers, nearest for validity)."""
+        """The same ego area at another resolution (linear for layers, a half-covered pixel is valid),
+        or, with ``shape``, the ego-centred ``shape`` at ``resolution``. ValueError when ``shape`` is
+        not given and the extent is not a whole number of ``resolution`` pixels (see ``EgoFrame.at``)."""
         if shape is None:
-            fh, fl = self.frame.extent_m
-            shape = (int(round(fh / resolution)), int(round(fl / resolution)))
+            shape = self.frame.at(resolution).shape
         check_raster_size(shape, len(self.classes) + 1, 8.0, what=f"BEV query resampled to {resolution} m/px")
         dst = EgoFrame(shape, resolution)
         m = pixel_transform(dst.pixel_from_ego(), Pose2D.identity(), self.frame.pixel_from_ego())
@@ -369,6 +378,71 @@ def write_image(path: str | Path, image: np.ndarray, params: Sequence[int] = ())
 def write_bitmask_png(path: str | Path, layers: np.ndarray) -> None:
     """Write (C, H, W) bool as a lossless single-channel PNG (atomically)."""
     write_image(path, encode_bitmask(layers))
+
+
+# --- the one block-mean downsampler ----------------------------------------------------------
+def downsample(a: np.ndarray, f) -> np.ndarray:
+    """Mean over ``f x f`` blocks (or ``(fy, fx)``) of the last two axes, float32; their sizes must divide by
+    the factor. (The aligners' ``alignment._search.area_resize`` resamples to any shape, cv2's INTER_AREA.)"""
+    fy, fx = (f, f) if isinstance(f, (int, np.integer)) else (int(f[0]), int(f[1]))
+    a = np.asarray(a, np.float32)
+    if fy == fx == 1:
+        return a
+    h, w = a.shape[-2:]
+    if h % fy or w % fx:
+        raise ValueError(f"shape {(h, w)} does not divide by {(fy, fx) if fy != fx else fy}")
+    out = np.zeros(a.shape[:-2] + (h // fy, w // fx), np.float32)
+    # fy*fx strided adds are several times faster than reshape(...).mean(axis=(-3, -1))
+    for di in range(fy):
+        for dj in range(fx):
+            out += a[..., di::fy, dj::fx]
+    out *= 1.0 / (fy * fx)
+    return out
+
+
+# --- world shapes drawn on a canvas (the synthetic town and the vector-map rasterizer) --------
+#: fractional bits of the drawn vertices (cv2's ``shift``): 1/16 px, so sub-pixel positions survive
+DRAW_SHIFT = 4
+
+
+def _fixed(frame: MapFrame, shapes, pad: float, corner: tuple[int, int]) -> list[np.ndarray]:
+    pts = [frame.cv_fixed(np.asarray(s, float), DRAW_SHIFT, pad) for s in shapes]
+    if corner != (0, 0):  # a whole-pixel move: exact in fixed point
+        d = np.array(corner) * (1 << DRAW_SHIFT)
+        pts = [(p - d).astype(np.int32) for p in pts]
+    return pts
+
+
+def fill_polygons(img: np.ndarray, frame: MapFrame, rings, value=1, *, pad: float = 0.0,
+                  corner: tuple[int, int] = (0, 0)) -> None:
+    """Fill world polygons (a list of (N, 2) rings; one call, so a polygon's holes, given after its outline,
+    stay empty) on ``img``, the canvas of ``frame`` padded by ``pad`` pixels on the top and left, or, with
+    ``corner`` = (col, row), the crop of it whose top-left pixel that is. cv2 sets every pixel the outline
+    touches (8-connected): a polygon grows by half a pixel per side."""
+    import cv2
+
+    if len(rings):
+        cv2.fillPoly(img, _fixed(frame, rings, pad, corner), value, lineType=cv2.LINE_8, shift=DRAW_SHIFT)
+
+
+def draw_polylines(img: np.ndarray, frame: MapFrame, lines, value=1, *, thickness: int = 1,
+                   pad: float = 0.0) -> None:
+    """Draw open world polylines (a list of (N, 2)) ``thickness`` pixels wide (8-connected) on the canvas of
+    ``frame`` padded by ``pad`` pixels (see :func:`fill_polygons`)."""
+    import cv2
+
+    if len(lines):
+        cv2.polylines(img, _fixed(frame, lines, pad, (0, 0)), False, value, thickness=thickness,
+                      lineType=cv2.LINE_8, shift=DRAW_SHIFT)
+
+
+def fill_disc(img: np.ndarray, frame: MapFrame, xy, radius_m: float, value=1) -> None:
+    """Fill the disc of ``radius_m`` round the world point ``xy`` on the canvas of ``frame``."""
+    import cv2
+
+    c = frame.cv_fixed(np.asarray(xy, float)[None], DRAW_SHIFT)[0]
+    cv2.circle(img, (int(c[0]), int(c[1])), int(round(radius_m / frame.resolution * (1 << DRAW_SHIFT))), value,
+               thickness=-1, lineType=cv2.LINE_8, shift=DRAW_SHIFT)
 
 
 # --- map <-> query ---------------------------------------------------------------------

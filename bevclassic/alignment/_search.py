@@ -18,15 +18,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import EgoFrame, MapFrame, Pose2D, pixel_transform
+from ..geometry import EgoFrame, MapFrame, Pose2D, grid_steps, pixel_transform
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..stages import Candidate
 
-__all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "map_canvas",
+__all__ = ["SearchRegion", "search_region", "seed_headings", "query_at", "class_canvas",
            "rotated_canvas_frame", "valid_radius_m", "rotate_queries", "stacked_query", "live_planes",
            "rotate_stacked_query", "rotate_masks", "area_resize", "query_to_window_transform",
-           "common_classes", "TransformCheck", "pose_from_transform", "canvas_ncc"]
+           "common_classes", "TransformCheck", "pose_from_transform"]
 
 
 @dataclass(frozen=True)
@@ -100,11 +100,8 @@ def query_at(query: BEVRaster, classes: tuple[str, ...], resolution: float
     valid : (h, w) float32, the valid fraction of each coarse pixel.
     frame : EgoFrame of the same metric extent at ``resolution``.
     """
-    fh, fl = query.frame.extent_m
-    shape = (int(round(fh / resolution)), int(round(fl / resolution)))
-    if abs(shape[0] * resolution - fh) > 1e-6 or abs(shape[1] * resolution - fl) > 1e-6:
-        raise ValueError(f"query extent {fh} x {fl} m is not a whole number of {resolution} m pixels")
-    frame = EgoFrame(shape, resolution)
+    frame = query.frame.at(resolution)  # ValueError: the extent is not whole pixels of ``resolution``
+    shape = frame.shape
     v = query.valid.astype(np.float32)
     src = query.layers[[query.classes.index(c) for c in classes]]
     lv = area_resize(src * v[None], shape)
@@ -114,13 +111,14 @@ def query_at(query: BEVRaster, classes: tuple[str, ...], resolution: float
     return layers, vv, frame
 
 
-def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: float
-               ) -> tuple[np.ndarray, np.ndarray, MapFrame]:
-    """The map on a north-up canvas covering ``bounds`` at ``resolution``.
+def class_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: float
+                 ) -> tuple[np.ndarray, np.ndarray, MapFrame]:
+    """The map's class layers on a north-up canvas covering ``bounds`` at ``resolution`` (the aligners').
 
     ``bounds`` is snapped outwards to the window's pixel grid at ``resolution``
     (anchored at the window's south-west corner). Parts outside the window are
-    unknown: they are filled with each class' mean over the known part.
+    unknown: each class' mean over the known part (see "The map beyond a window" in
+    :mod:`bevclassic.raster`).
 
     Returns
     -------
@@ -188,6 +186,10 @@ def map_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution: 
     return layers.astype(np.float32, copy=False), known > 0.5, frame  # a fresh array already
 
 
+#: the earlier name, still imported by integrity.py (whose owner moves it to ``class_canvas``): not in __all__
+map_canvas = class_canvas
+
+
 def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
     """Largest distance from the ego origin to the far corner of a valid pixel, metres."""
     valid = np.asarray(valid) > 0
@@ -218,7 +220,7 @@ def rotated_canvas_frame(qframe: EgoFrame, radius_m: float | None = None) -> Map
     h, w = qframe.shape
     full = 0.5 * math.hypot(h, w) * qframe.resolution
     radius = full if radius_m is None else min(float(radius_m), full)
-    half_px = max(1, int(math.ceil(radius / qframe.resolution - 1e-6)))
+    half_px = max(1, grid_steps(radius, 0.0, qframe.resolution, "up"))
     half = half_px * qframe.resolution
     return MapFrame((-half, -half, half, half), qframe.resolution)
 
@@ -330,36 +332,3 @@ def pose_from_transform(transform: np.ndarray, query_frame: EgoFrame, map_frame:
     skew = math.degrees(math.atan2(f[0] * l[1] - f[1] * l[0], f @ l)) - 90.0
     return TransformCheck(Pose2D(float(world[0, 0]), float(world[0, 1]), yaw),
                           float(np.hypot(*f) / axis_m), float(np.hypot(*l) / axis_m), float(skew))
-
-
-def canvas_ncc(query: BEVRaster, layers: np.ndarray, frame: MapFrame, pose: Pose2D,
-               classes: tuple[str, ...], known: np.ndarray | None = None) -> float:
-    """Masked multi-class NCC of the query placed at ``pose`` on a map canvas.
-
-    Parameters
-    ----------
-    query : BEVRaster
-    layers : (C, H, W) float32, the map canvas of ``classes`` (see :func:`map_canvas`)
-    frame : MapFrame of the canvas
-    pose : world pose of the query's ego
-    classes : the classes of ``layers`` (all present in the query)
-    known : (H, W) bool, optional; where the canvas holds map data (others do not count)
-
-    Returns
-    -------
-    float in [-1, 1]: the joint NCC over the query's observed pixels (-1 if none).
-    """
-    from ..raster import project_query_to_map
-
-    q = query.with_classes(classes)
-    ql, m = project_query_to_map(q, pose, frame, interpolation="linear")
-    if known is not None:
-        m = m & known
-    if float(m.sum()) < 1:
-        return -1.0
-    a = ql[:, m]
-    b = layers[:, m]
-    a = a - a.mean(axis=1, keepdims=True)
-    b = b - b.mean(axis=1, keepdims=True)
-    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
-    return float((a * b).sum() / den) if den > 0 else 0.0

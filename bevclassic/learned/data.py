@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D, grid_steps, pixel_transform, warp_layers
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
+from ..retrieval._features import block_factor
 
 __all__ = ["query_input", "map_input", "downsample_map", "cell_targets", "Example",
            "random_window", "augment", "classes_problem"]
@@ -30,6 +31,8 @@ def _area_resize(stack: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if (th, tw) == (h, w):
         return stack.astype(np.float32, copy=False)
     if h % th == 0 and w % tw == 0:
+        # not raster.downsample: its strided adds sum in another order (up to 2e-7 apart on soft queries),
+        # and the trained models were fitted on these inputs
         return stack.reshape(c, th, h // th, tw, w // tw).mean(axis=(2, 4), dtype=np.float32)
     import cv2
 
@@ -87,11 +90,7 @@ def downsample_map(window: MapRaster, resolution: float) -> tuple[np.ndarray, Ma
     stack : (len(classes) + 1, h, w) float32; last channel all ones (maps are fully known).
     frame : the MapFrame of ``stack``.
     """
-    k = resolution / window.resolution
-    if abs(k - round(k)) > 1e-6 or round(k) < 1:
-        raise InputError(f"model resolution {resolution} m/px is not a whole multiple of the map "
-                         f"resolution {window.resolution} m/px")
-    k = int(round(k))
+    k = block_factor(resolution, window.resolution, "model resolution (over the map's)")
     H, W = window.frame.shape
     h, w = H // k, W // k
     if h < 1 or w < 1:
