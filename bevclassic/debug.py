@@ -142,7 +142,8 @@ def _window_picture(window, grid, result: LocalizationResult, truth: Pose2D | No
     if shown is not None and result.query is not None:
         draw_footprint(img, frame, shown, result.query.frame, RED, scale)
         draw_arrow(img, frame, shown, RED, 20.0, scale)
-        draw_text(img, frame, shown, f"p={result.p_2m:.2f}", RED, scale)
+        if result.p_2m is not None:
+            draw_text(img, frame, shown, f"p={result.p_2m:.2f}", RED, scale)
     return img
 
 
@@ -402,10 +403,15 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
         "files": files,
     }
     bundle = jsonable(bundle)
-    verdict = ("OK" if result.ok else "DECLINED") + (f", error {err['position_m']:.2f} m / "
-                                                      f"{err['heading_deg']:.1f} deg" if err else "")
+    # the decision localize prints (ACCEPT / REJECT / UNRATED): "OK" read as accepted where localize said REJECT
+    decision = {True: "ACCEPT", False: "REJECT", None: "UNRATED"}[result.accepted]
+    verdict = (f"{decision} ({'ok' if result.ok else 'declined'})"
+               + (f", error {err['position_m']:.2f} m / {err['heading_deg']:.1f} deg" if err else ""))
     comp = tile(panels)
-    lines = [f"{sample_id}: {verdict}; top-1 cell {result.cell} (truth {true_cell}); p_2m {result.p_2m:.2f}, "
+    truth_text = f" (truth {true_cell})" if true_cell is not None else (" (truth outside the window)"
+                                                                          if truth is not None else "")
+    p_text = "no p_2m" if result.p_2m is None or not rated else f"p_2m {result.p_2m:.2f}"
+    lines = [f"{sample_id}: {verdict}; top-1 cell {result.cell}{truth_text}; {p_text}, "
              f"{len(result.hypotheses)} hypotheses"]
     if window_verdict is not None and window_verdict["stage"] != "found":
         where = f" (place search: {place_verdict['stage']})" if place_verdict is not None else ""

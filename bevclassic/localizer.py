@@ -84,7 +84,7 @@ class LocalizerConfig:
     select : {"confidence", "ncc"}
         Winner among the aligned candidates: the highest aligner confidence, or the
         highest masked NCC of the query at the aligned pose
-        (:func:`bevclassic.alignment.correlation.placement_ncc`), comparable across blocks.
+        (:func:`bevclassic.ncc.placement_ncc`), comparable across blocks.
     select_min_gain : float
         A lower-ranked candidate replaces the first one only when its score is higher
         by more than this (the coarse rank breaks near-ties).
@@ -97,7 +97,7 @@ class LocalizerConfig:
         ``bevclassic localize`` prints ACCEPT when the pose's ``p_2m`` reaches this.
     calibration : str
         The p_2m table (:mod:`bevclassic.integrity`): ``auto`` (the committed table of
-        the segmenter's family), ``none`` (p_2m 0, no hypotheses) or a JSON table's path.
+        the segmenter's family), ``none`` (p_2m None, no hypotheses) or a JSON table's path.
     """
 
     segmenter: StageConfig = field(default_factory=_segmenter)
@@ -176,9 +176,11 @@ class LocalizationResult:
         (:meth:`Localizer.fuse_history`); for a BEV built from sensors, which fuses no history query
         rasters, the lidar sweeps its segmenter accumulated (``frames_fused``: the sweep and up to the
         segmenter's ``max_history`` of ``sensors.lidar_history``, whatever ``frames`` says).
-    p_2m : float in [0, 1]
+    p_2m : float in [0, 1] or None
         Calibrated probability that ``pose`` (or, when not ok, the best pose found) is
-        within 2 m of the truth; 0 when no pose exists.
+        within 2 m of the truth; 0 when no pose exists. None when the configuration estimates
+        none (``calibration`` ``none``), as predictions.jsonl then has no ``p_2m`` (0 would read as
+        a confident "wrong").
     hypotheses : tuple of Hypothesis
         Other poses that the evidence could not rule out, best first, each with its p_2m.
     latest : BEVRaster or None
@@ -202,7 +204,7 @@ class LocalizationResult:
     timings: dict
     query: BEVRaster | None = None
     frames_used: int = 1
-    p_2m: float = 0.0
+    p_2m: float | None = None
     hypotheses: tuple[Hypothesis, ...] = ()
     latest: BEVRaster | None = None
     accepted: bool | None = None
@@ -215,7 +217,8 @@ class LocalizationResult:
         scores = getattr(self.retrieval, "cell_scores", None)
         cells = "x".join(str(v) for v in getattr(scores, "shape", ())) or "no"
         query = "None" if self.query is None else "x".join(str(v) for v in self.query.layers.shape)
-        return (f"LocalizationResult(ok={self.ok}, pose={pose}, p_2m={self.p_2m:.3f}, accepted={self.accepted}, "
+        p_2m = "None" if self.p_2m is None else f"{self.p_2m:.3f}"
+        return (f"LocalizationResult(ok={self.ok}, pose={pose}, p_2m={p_2m}, accepted={self.accepted}, "
                 f"confidence={self.confidence:.3f}, cell={self.cell}"
                 + (f", reason={self.reason!r}" if self.reason else "")
                 + f", retrieval: {len(self.retrieval.candidates)} candidates on {cells} cells, "
@@ -569,7 +572,7 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
 def _ncc_score(query: BEVRaster, window: MapRaster, alignment: Alignment) -> float:
     if not alignment.ok or alignment.pose is None:
         return -1.0
-    from .alignment.correlation import placement_ncc
+    from .ncc import placement_ncc
 
     return placement_ncc(query, window, alignment.pose)
 

@@ -329,15 +329,17 @@ def test_readme_speed_numbers_are_speed_session19_md():
 
 
 def test_localize_docstring_on_calibration_none(monkeypatch, capsys):
-    """bc.localize's docstring: with calibration none p_2m is 0 and there are no hypotheses, and the decision
-    is UNRATED (accepted None), while the pose is still found."""
+    """bc.localize's docstring: with calibration none p_2m is None (not estimated, as predictions.jsonl leaves it
+    out; it was 0.0, a confident "wrong", probe23) and there are no hypotheses, and the decision is UNRATED
+    (accepted None), while the pose is still found."""
     import bevclassic as bc
 
-    assert "``none``: p_2m 0, no hypotheses" in " ".join(bc.localize.__doc__.split())
+    assert "``none``: p_2m None, no hypotheses" in " ".join(bc.localize.__doc__.split())
     ns, code, _ = _run_python_example(monkeypatch, capsys)
     result = bc.localize(ns["query"], ns["bits"], resolution=0.5, bounds=ns["bounds"], window=(50, 50, 550, 550),
                          overrides={"calibration": "none"})
-    assert result.ok and result.p_2m == 0.0 and result.hypotheses == () and result.accepted is None
+    assert result.ok and result.p_2m is None and result.hypotheses == () and result.accepted is None
+    assert "p_2m=None" in repr(result)
     assert result.pose.distance(bc.Pose2D(354.0, 411.0, -1.7)) < 2.0
 
 

@@ -186,10 +186,6 @@ def class_canvas(window: MapRaster, classes: tuple[str, ...], bounds, resolution
     return layers.astype(np.float32, copy=False), known > 0.5, frame  # a fresh array already
 
 
-#: the earlier name, still imported by integrity.py (whose owner moves it to ``class_canvas``): not in __all__
-map_canvas = class_canvas
-
-
 def valid_radius_m(valid: np.ndarray, qframe: EgoFrame) -> float:
     """Largest distance from the ego origin to the far corner of a valid pixel, metres."""
     valid = np.asarray(valid) > 0

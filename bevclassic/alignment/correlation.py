@@ -78,8 +78,6 @@ from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
 from ..registry import register
 from ..stages import Alignment, Candidate
 from ..ncc import GroupedMapSpectrum, MapSpectrum, joint_ncc_centre_var
-# placement_ncc lives in ncc.py; the name stays importable here for localizer.py (the lead moves its import)
-from ..ncc import placement_ncc  # noqa: F401
 from ..retrieval._common import parabola, peak_offset
 from ._search import (SearchRegion, class_canvas, common_classes, live_planes, query_at,
                       query_to_window_transform, rotate_masks, rotate_stacked_query, rotated_canvas_frame,

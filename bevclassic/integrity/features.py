@@ -96,12 +96,12 @@ def _surface(prep, window, x: float, y: float, yaws, radius_m: float, *, shared_
     ``shared_var``: one map-variance surface (the middle heading's) for headings a degree
     or so apart, which costs about half (:func:`bevclassic.ncc.joint_ncc_shared_var`)."""
     from ..ncc import MapSpectrum, joint_ncc
-    from ..alignment._search import map_canvas, rotate_queries
+    from ..alignment._search import class_canvas, rotate_queries
 
     classes, layers, valid, qframe, canvas = prep
     t, m = rotate_queries(layers, valid, qframe, list(yaws), canvas)
     h = canvas.bounds[2] + radius_m
-    mlayers, _known, frame = map_canvas(window, classes, (x - h, y - h, x + h, y + h), qframe.resolution)
+    mlayers, _known, frame = class_canvas(window, classes, (x - h, y - h, x + h, y + h), qframe.resolution)
     spec = MapSpectrum(mlayers, canvas.shape)
     vol = spec.ncc(t, m, spec.variance(m[len(m) // 2])) if shared_var else joint_ncc(spec, t, m)
     oh, ow = vol.shape[1:]
