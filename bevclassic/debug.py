@@ -426,6 +426,7 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
                     cv2.LINE_AA)
     files["composite"] = save_rgb(out / "composite.png", np.vstack([title, comp])).name
     bundle["files"] = files
+    bundle["title"] = lines  # the composite's title, whole (the picture cuts it to its width)
     atomic_write_text(out / "bundle.json", json.dumps(bundle, indent=2) + "\n")
     remove_stale(out, earlier, files.values())  # an earlier bundle's pictures (another sample, aligner)
     return bundle

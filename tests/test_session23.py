@@ -100,3 +100,25 @@ def test_auto_takes_a_sensor_bev_s_p_2m_from_the_lidar_family_s_table(tmp_path):
     assert table_paths(cfg)[0].name == "fast.json" and table_paths(cfg, "fusion")[0].name == "lidar.json"
     assert {"p_2m table fast.json", "p_2m table lidar.json"} <= set(p2m_tables(resolve("fast")[1]))
     assert "p_2m table fast.json" not in p2m_tables(resolve("lidar")[1])
+
+
+def test_the_composite_s_title_carries_localize_s_decision(tmp_path):
+    """composite.png's title said "OK" where localize printed REJECT (probe23); it now carries the decision, and
+    the bundle holds the title whole. Under calibration none it is UNRATED with no p_2m."""
+    from bevclassic.dataset import Dataset
+    from bevclassic.debug import write_bundle
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "ds", seed=33, samples=1, level="noisy", town_size_m=600.0)
+    ds = Dataset(tmp_path / "ds")
+    sid = ds.samples[0].id
+    strict = write_bundle(ds, sid, Localizer(resolve("fast", {"accept_p_2m": 1.0})[1]), tmp_path / "a")
+    assert strict["ok"] and strict["accept"] is False
+    assert strict["title"][0].startswith(f"{sid}: REJECT (ok)") and " OK" not in strict["title"][0]
+    loose = write_bundle(ds, sid, Localizer(resolve("fast", {"accept_p_2m": 0.0})[1]), tmp_path / "b")
+    assert loose["title"][0].startswith(f"{sid}: ACCEPT (ok)") and "p_2m " in loose["title"][0]
+    off = write_bundle(ds, sid, Localizer(resolve("fast", {"calibration": "none"})[1]), tmp_path / "c")
+    assert off["title"][0].startswith(f"{sid}: UNRATED (ok)") and "no p_2m" in off["title"][0]
+    assert "(truth (" in off["title"][0]
