@@ -1,7 +1,7 @@
 """Whole-map place-search settings against each other on tuning towns, query by query.
 
 Each town (``write_dataset`` noisy, its seed and side) is searched as a whole by every variant
-(retriever options on top of ``fast``), the variants taking turns query by query in one
+(retriever options on top of ``fast``; a ``"localizer"`` key holds localizer options), the variants taking turns query by query in one
 process so that the machine's load hits them alike; ``window`` variants search the sample's
 500 m window instead (the time the whole-map search is compared with). Prints, per town and
 pooled: R@1m count, median and mean CPU ms (retrieve + align + integrity, ``time.process_time``),
@@ -93,6 +93,8 @@ def run_town(path: Path, n: int, variants: dict[str, dict],
     locs = {}
     for name, opts in variants.items():
         cfg = mods[package[name]]["presets"].preset("fast")
+        opts = dict(opts)
+        cfg.update(opts.pop("localizer", {}))  # a variant's localizer options (top_k ...), beside the retriever's
         # whole-map variants use the place search at any area; window variants never see one
         cfg["retriever"]["options"] = {"place_search_min_km2": 0.0, **opts}
         locs[name] = mods[package[name]]["localizer"].Localizer(cfg)
