@@ -42,7 +42,8 @@ FOUND_M = 2.0
 #: finer levels refine +-8 m around it, so a level-0 peak this close can still reach the truth
 BASIN_M, BASIN_DEG = 4.0, 10.0
 #: why a fine stage whose block held the truth ended more than FOUND_M off, in search order:
-#: ``reselect`` a lower-ranked cell replaced a top-cell alignment within FOUND_M; ``failed`` the
+#: ``reselect`` one aligned block's pose within FOUND_M lost the pick to another block's (a lower-ranked
+#: cell replaced the top cell's right answer, or the top cell's was kept over the truth's); ``failed`` the
 #: top cell's alignment found no pose (or refused the one it found, for an aligner without level
 #: states); ``seed_heading`` no heading the top candidate seeded the search with is near the true
 #: one; ``level0`` the truth's basin was not among the coarsest level's hypotheses; ``pruned`` it

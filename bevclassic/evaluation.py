@@ -144,7 +144,7 @@ def to_prediction(sample_id: str, result, *, time_s: float, cpu_s: float, calibr
                       score=_round(result.score) or 0.0, ok=bool(result.ok), time_s=_round(time_s) or 0.0,
                       # unrounded: a threshold decides on the line as the localizer decided on the result
                       # (0.89996 written as 0.9 was covered at 0.9 while localize said REJECT)
-                      extra=extra, p_2m=float(result.p_2m) if calibrated else None,
+                      extra=extra, p_2m=float(result.p_2m) if calibrated and result.p_2m is not None else None,
                       hypotheses=tuple(result.hypotheses))
 
 
@@ -255,7 +255,7 @@ def _localize_one(sample_id: str, state: dict | None = None) -> Prediction:
     from .integrity import estimates_p_2m
 
     t0, c0 = time.perf_counter(), time.process_time()
-    # calibration "none": p_2m stays 0 in the result, which the lines wrote as a probability (ECE 0.8)
+    # calibration "none": no p_2m on the line (a 0 written there was read as a probability: ECE 0.8)
     calibrated = estimates_p_2m(loc.config)
     try:
         sample = ds[sample_id]
@@ -311,6 +311,10 @@ def versions() -> dict[str, str]:
     return out
 
 
+#: the prefix of the p_2m table entries in a run's recorded versions
+P2M_TABLE = "p_2m table "
+
+
 def p2m_tables(config: Mapping) -> dict[str, str]:
     """``{"p_2m table NAME": short sha1}`` of the p_2m table files a localizer config uses (none for
     ``calibration: none``). They are refitted between sessions under one name: a run resumed across a
@@ -324,7 +328,7 @@ def p2m_tables(config: Mapping) -> dict[str, str]:
     # segmenter auto takes a sensor BEV's p_2m from the lidar family's table: both may serve a run
     seg = {"fast": "query", "lidar": "lidar"}
     paths = list(dict.fromkeys(p for fam in families(cfg) for p in table_paths(cfg, seg[fam]) if p is not None))
-    return {f"p_2m table {p.name}": hashlib.sha1(p.read_bytes()).hexdigest()[:12] for p in paths if p.is_file()}
+    return {f"{P2M_TABLE}{p.name}": hashlib.sha1(p.read_bytes()).hexdigest()[:12] for p in paths if p.is_file()}
 
 
 def is_run_config(record) -> bool:
@@ -404,6 +408,11 @@ def _check_config(out: Path, record: dict) -> list[str]:
         changed = ([f"{k} {before[k]} -> {record['versions'][k]}"
                     for k in sorted(set(before) & set(record["versions"])) if before[k] != record["versions"][k]]
                    if isinstance(before, dict) else [])
+        # a p_2m table the folder's record lacks where it lists others: the run now reads a table its earlier
+        # lines did not (session 23: auto's sensor BEVs read lidar.json)
+        if isinstance(before, dict) and any(k.startswith(P2M_TABLE) for k in before):
+            changed += [f"{k} (not read before) -> {record['versions'][k]}" for k in sorted(record["versions"])
+                        if k.startswith(P2M_TABLE) and k not in before]
         if changed:
             notes.append(f"library versions or p_2m tables changed since this run folder was started (its earlier "
                          f"lines were written with the old ones): {', '.join(changed)} "

@@ -35,7 +35,7 @@ from .errors import ConfigError
 from .geometry import Pose2D
 from .grid import SearchGrid
 from .raster import BEVRaster, MapRaster
-from .stages import Alignment, Candidate, CountsFrames, Retrieval, SensorInput
+from .stages import Alignment, Candidate, CountsFrames, InvalidResultError, Retrieval, SensorInput
 
 __all__ = ["StageConfig", "LocalizerConfig", "Localizer", "LocalizationResult", "AlignedCandidate",
            "WindowCache", "align_candidates", "Stopwatch"]
@@ -273,12 +273,17 @@ class WindowCache:
         self.index: Any = None
         self.maps = MapIndexStore()
 
+    def drop_window(self) -> None:
+        """Forget the window (its index may be a view of the map index, which it would keep alive);
+        the map index stays."""
+        self.key = None
+        self.window = self.grid = self.index = None
+
     def get(self, key: tuple, build) -> tuple[MapRaster, SearchGrid, Any, bool]:
         """``(window, grid, index, reused)``; ``build()`` -> (window, grid, index) on a miss."""
         if key == self.key:
             return self.window, self.grid, self.index, True
-        self.key = None  # drop the old window before building the next one
-        self.window = self.grid = self.index = None
+        self.drop_window()  # before building the next one
         self.window, self.grid, self.index = build()
         self.key = key
         return self.window, self.grid, self.index, False
@@ -309,7 +314,9 @@ class Localizer:
         self.segmenter = registry.create("segmenter", c.segmenter.name, c.segmenter.options)
         self.retriever = registry.create("retriever", c.retriever.name, c.retriever.options)
         self.aligner = registry.create("aligner", c.aligner.name, c.aligner.options)
-        integrity.load_model(c)  # a missing or malformed p_2m table fails here, before any work
+        # a missing or malformed p_2m table fails here, before any work: auto's sensor BEVs read the lidar table
+        for segmenter in ((None, "lidar") if c.segmenter.name == "auto" else (None,)):
+            integrity.load_model(c, segmenter)
         self._cache = WindowCache()
         # the map localize_map last indexed and its key in self._cache.maps (whose index it is, until replaced)
         self._map: MapRaster | None = None
@@ -390,7 +397,10 @@ class Localizer:
             with watch("prepare"):
                 index = self.prepare(window, grid)
         with watch("retrieve"):
-            retrieval = self.retriever.retrieve(fused, index)
+            try:
+                retrieval = self.retriever.retrieve(fused, index)
+            except InvalidResultError as e:  # a plugin's: say whose
+                raise InvalidResultError(f"retriever '{self.config.retriever.name}': {e}") from None
         cell = retrieval.best.cell if retrieval.best is not None else None
 
         def finish(ok, pose, reason, conf, aligned, chosen):
@@ -436,7 +446,9 @@ class Localizer:
         (:meth:`prepare` of the crop) would not see that map and can rank other cells near the
         window's edge. The index of the most recent map is kept for the next call with the same map
         (the same object, or equal layers, classes and frame: a map edited in place after a call is
-        still the same object, so pass a copy); ``timings["index"]`` is the time building it took (0
+        still the same object, so pass a copy). A Localizer holds one map's index at a time, for this
+        method and :meth:`localize_sample` alike: switching between a dataset's map and another raster
+        builds (or loads) it again; ``timings["index"]`` is the time building it took (0
         when kept). Its cost grows with the map's area, in time and memory (a 3 km town: about 6 s and
         1.1 GB, against about 1 s for a 500 m crop), so a caller with a city map and many queries
         keeps one Localizer. Other retrievers prepare the window as :meth:`localize` does.
@@ -453,7 +465,9 @@ class Localizer:
         if self._map is not map_raster or store.key != self._map_key:
             key = "raster:" + _map_digest(map_raster)
             if key != store.key:
-                store.key = store.index = None  # the old index goes before the next is built
+                # the old index goes before the next is built, with the window view of it localize_sample kept
+                self._cache.drop_window()
+                store.key = store.index = None
                 t0 = time.perf_counter()
                 index = build_index(self.retriever, map_raster)
                 index_s = time.perf_counter() - t0
@@ -488,7 +502,7 @@ class Localizer:
             return window, grid, index
 
         if not reuse_window:
-            self._cache = WindowCache()
+            self._cache.drop_window()  # the window is built again; the map's index (in memory) is kept
         window, grid, index, _ = self._cache.get(key, build)
         return _with_index_times(self.localize(inputs, window, grid, index=index, history=history), prep, index_s)
 
@@ -554,7 +568,10 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
                 for a in aligned):
             continue
         ta = time.perf_counter()
-        al = aligner.align(query, window, grid, cand)
+        try:
+            al = aligner.align(query, window, grid, cand)
+        except InvalidResultError as e:  # a plugin's: say whose
+            raise InvalidResultError(f"aligner '{config.aligner.name}': {e}") from None
         aligned.append(AlignedCandidate(rank, cand, al, time.perf_counter() - ta, float(al.confidence)))
     if config.select == "ncc" and len(aligned) > 1:
         # one score for every block (only needed when there is something to compare)

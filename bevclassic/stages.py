@@ -17,9 +17,14 @@ from .grid import SearchGrid
 from .raster import BEVRaster, MapRaster
 
 __all__ = [
-    "Candidate", "Retrieval", "Alignment", "Segmenter", "Retriever", "Aligner", "MapIndex",
+    "InvalidResultError", "Candidate", "Retrieval", "Alignment", "Segmenter", "Retriever", "Aligner", "MapIndex",
     "SensorInput", "CountsFrames", "ChoosesPerSample", "MapIndexedRetriever", "ReadsOwnClasses", "FixedGrid",
 ]
+
+
+class InvalidResultError(ValueError):
+    """A stage's result that breaks its type's rules (an ok Alignment without a pose, a failed one without a
+    reason ...); the localizer names the stage that made it."""
 
 
 @dataclass(frozen=True)
@@ -63,9 +68,9 @@ class Retrieval:
     def __post_init__(self):
         # a failed estimate is a value with a reason; an ok one has what it claims, so a consumer tests ok alone
         if self.ok and not self.candidates:
-            raise ValueError("Retrieval(ok=True) needs at least one candidate; use Retrieval.failed(reason, shape)")
+            raise InvalidResultError("Retrieval(ok=True) needs at least one candidate; use Retrieval.failed(reason, shape)")
         if not self.ok and not (isinstance(self.reason, str) and self.reason.strip()):
-            raise ValueError("Retrieval(ok=False) needs a reason saying why")
+            raise InvalidResultError("Retrieval(ok=False) needs a reason saying why")
 
     @property
     def best(self) -> Candidate | None:
@@ -110,9 +115,9 @@ class Alignment:
 
     def __post_init__(self):
         if self.ok and self.pose is None:
-            raise ValueError("Alignment(ok=True) needs a pose; use Alignment.failed(reason)")
+            raise InvalidResultError("Alignment(ok=True) needs a pose; use Alignment.failed(reason)")
         if not self.ok and not (isinstance(self.reason, str) and self.reason.strip()):
-            raise ValueError("Alignment(ok=False) needs a reason saying why")
+            raise InvalidResultError("Alignment(ok=False) needs a reason saying why")
 
     @classmethod
     def failed(cls, reason: str, **kw) -> "Alignment":

@@ -169,14 +169,13 @@ def _die_on_two(x):  # runs in a pool worker: the process dies as the OOM killer
 
 
 def _square_late_first(item):
-    """Item 0 finishes only after item 1 has (on the other worker), whatever the machine's load: a sleep of
-    0.3 s was not always enough on two busy cores."""
+    """Item 0 finishes only once the parent has a result in hand (the marker it writes then), whatever the
+    machine's load: a sleep of 0.3 s, then a marker written by item 1 itself, were not always enough on two
+    busy cores (the parent could still receive item 0 first)."""
     import time
 
     x, marker = item
-    if x == 1:
-        Path(marker).write_text("done")
-    if x == 0:
+    if x == 0 and marker:
         t0 = time.monotonic()
         while not Path(marker).exists() and time.monotonic() - t0 < 60:
             time.sleep(0.01)
@@ -189,12 +188,14 @@ def test_the_benchmarks_pool_is_the_librarys_and_a_dead_worker_is_its_error(monk
 
     C = load_eval("_common")
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "eval"))  # the workers import it
-    items = [(x, str(tmp_path / "first")) for x in range(5)]
-    assert list(C.pool_map(_square_late_first, items, 2)) == [0, 1, 4, 9, 16]
-    # as they finish: the first item, held until the second is done, does not come first
-    items = [(x, str(tmp_path / "second")) for x in range(5)]
-    got = list(pool_map(_square_late_first, items, 2, ordered=False))
-    assert sorted(got) == [0, 1, 4, 9, 16] and got[0] != 0 and got.index(1) < got.index(0)
+    assert list(C.pool_map(_square_late_first, [(x, "") for x in range(5)], 2)) == [0, 1, 4, 9, 16]
+    # as they finish: item 0 is held until the parent has received another item's result
+    marker = tmp_path / "received"
+    got = []
+    for value in pool_map(_square_late_first, [(x, str(marker)) for x in range(5)], 2, ordered=False):
+        got.append(value)
+        marker.write_text("one result in")
+    assert sorted(got) == [0, 1, 4, 9, 16] and got[0] != 0
     # the benchmarks' own pool raised a RuntimeError of its own words, the library WorkerDiedError
     with pytest.raises(WorkerDiedError, match="a benchmark worker process died"):
         list(C.pool_map(_die_on_two, range(4), 2))

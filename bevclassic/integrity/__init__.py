@@ -30,9 +30,9 @@ A :class:`P2MModel` (standardised features -> L2-regularised logistic regression
 optionally followed by isotonic recalibration) maps the features to ``p_2m``. Its
 fitted table is JSON under ``bevclassic/calibration/`` (``<family>.json``, written by
 ``eval/fit_p2m.py``, which records the command, commit and seeds), loaded lazily:
-family ``fast`` for query rasters, ``lidar`` for the lidar and fusion segmenters.
-``LocalizerConfig.calibration`` picks ``auto`` (by family), ``none`` (p_2m stays 0,
-no hypotheses) or the path of a table. The feature-matching aligners (ORB, SIFT, AKAZE)
+family ``fast`` for query rasters, ``lidar`` for BEVs of the lidar and fusion segmenters
+(also those ``auto`` builds from a sample's sensors). ``LocalizerConfig.calibration`` picks
+``auto`` (by family), ``none`` (p_2m None, no hypotheses) or the path of a table. The feature-matching aligners (ORB, SIFT, AKAZE)
 lack the fine-stage features (``ecc`` carries its correlation seed's); they get the
 family's table with those features at their neutral value (:data:`MISSING`), which the
 table was not fitted on: their p_2m is uncalibrated, and an eval run says so
