@@ -62,8 +62,10 @@ def test_a_point_north_of_the_window_has_no_cell():
 
 
 def test_cells_of_a_fixed_size_absorb_float_noise():
-    """GRD14: 1.1 / 0.1 is 11.000000000000002 in floats; that is 11 cells, not a window to refuse."""
-    assert SearchGrid.of_cell_size((0.0, 0.0, 1.1, 1.1), 0.1).shape == (11, 11)
+    """GRD14: 6.9 / 0.3 is 23.000000000000004 in floats (and 0.7 / 0.1 is 6.999999999999999); those are 23
+    and 7 cells, not windows to refuse."""
+    assert 6.9 / 0.3 > 23 and 0.7 / 0.1 < 7
+    assert SearchGrid.of_cell_size((0.0, 0.0, 6.9, 6.9), 0.3).shape == (23, 23)
     assert SearchGrid.of_cell_size((0.0, 0.0, 0.7, 0.3), 0.1).shape == (3, 7)
     with pytest.raises(GridSpecError) as e:
         SearchGrid.of_cell_size((0.0, 0.0, 1.15, 1.1), 0.1)
