@@ -170,16 +170,25 @@ def test_unbounded_search_options_are_refused_naming_the_key(setting, message, t
 
 
 def test_the_bounds_keep_the_sweeps_in_use():
+    """The presets and the widest sweeps in use build as asked (not clamped), and one step past a bound is
+    refused: the bounds sit at the sweeps in use."""
+    from bevclassic.config import parse_overrides
+    from bevclassic.errors import ConfigError
     from bevclassic.localizer import Localizer
     from bevclassic.presets import resolve
 
     for name in ("fast", "accurate", "paper-orb", "lidar", "fusion"):
-        Localizer(resolve(name)[1])  # the presets pass
-    from bevclassic.config import parse_overrides
-
-    Localizer(resolve("fast", parse_overrides(["aligner.options.heading_steps_deg=[0.1,1,0.5]",
-                                               "aligner.options.seed_span_deg=180"]))[1])
-    Localizer(resolve("accurate", parse_overrides(["retriever.options.rotations=720"]))[1])
+        loc = Localizer(resolve(name)[1])  # the presets pass
+        assert loc.config.aligner.name == resolve(name)[1]["aligner"]["name"]
+    wide = Localizer(resolve("fast", parse_overrides(["aligner.options.heading_steps_deg=[0.1,1,0.5]",
+                                                      "aligner.options.seed_span_deg=180"]))[1])
+    assert wide.aligner.config.heading_steps_deg == (0.1, 1.0, 0.5) and wide.aligner.config.seed_span_deg == 180.0
+    fine = Localizer(resolve("accurate", parse_overrides(["retriever.options.rotations=720"]))[1])
+    assert fine.retriever.config.rotations == 720
+    for preset, past in (("fast", "aligner.options.seed_span_deg=180.5"),
+                         ("accurate", "retriever.options.rotations=721")):
+        with pytest.raises(ConfigError, match="out of range"):
+            Localizer(resolve(preset, parse_overrides([past]))[1])
 
 
 # --- supersample is part of what the preflight checks ------------------------------------------

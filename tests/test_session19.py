@@ -119,7 +119,6 @@ def test_coarse_probe_counts_what_eval_retrieves(tmp_path, capsys):
     from _eval_modules import load_eval
 
     from bevclassic.dataset import Dataset
-    from bevclassic.grid import SearchGrid
     from bevclassic.localizer import Localizer
     from bevclassic.presets import resolve
     from bevclassic.synth import write_dataset
@@ -132,6 +131,7 @@ def test_coarse_probe_counts_what_eval_retrieves(tmp_path, capsys):
     for s in ds:
         cell, truth = loc.localize_sample(ds, s).cell, ds.grid(s).cell_of(s.pose.xy)
         top1 += tuple(cell) == tuple(truth)
-        top3 += SearchGrid.cells_within(tuple(cell), tuple(truth), 1)
+        # the format's rule written out, not SearchGrid.cells_within (the probe's own helper: no oracle of it)
+        top3 += abs(cell[0] - truth[0]) <= 1 and abs(cell[1] - truth[1]) <= 1
     assert probe.main([str(tmp_path / "d"), "--variants", "{}"]) == 0
     assert f"{{}}: n 4, top-1x1 {top1}, top-3x3 {top3}," in capsys.readouterr().out

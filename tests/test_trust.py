@@ -83,6 +83,16 @@ def test_committed_table_is_the_fit_of_its_committed_rows(family):
     np.testing.assert_allclose(refit.coef, committed.coef, atol=1e-9)
     np.testing.assert_allclose(refit.predict(X), committed.predict(X), atol=1e-9)
     assert committed.meta["n"] == len(X)
+    # and the table predicts as its JSON says, worked out here from the file alone: a refit and the committed
+    # model that both skipped a step (the isotonic map, the clipping) would agree with each other
+    d = json.loads((integrity.CALIBRATION_DIR / f"{family}.json").read_text())
+    z = ((np.clip(X, d["range"]["lo"], d["range"]["hi"]) - d["mean"]) / d["scale"]) @ np.array(d["coef"]) \
+        + d["intercept"]
+    by_hand = 1.0 / (1.0 + np.exp(-z))
+    if d["isotonic"] is not None:
+        by_hand = np.interp(by_hand, d["isotonic"]["x"], d["isotonic"]["y"])
+    np.testing.assert_allclose(committed.predict(X), by_hand, atol=1e-12)
+    assert (d["isotonic"] is not None) == (family == "lidar")  # the lidar table's map is checked above
 
 
 def test_malformed_table_is_a_config_error(tmp_path):
@@ -305,6 +315,10 @@ def test_area_correction_keeps_windows_and_only_lowers_p_over_a_city():
     lowered = [corr(float(p), integrity.search_scale(city)) for p in ps]
     assert [corr(float(p), 0.0) for p in ps] == list(ps)  # a window keeps the table's p_2m
     assert all(a <= p + 1e-12 for a, p in zip(lowered, ps))  # never raised
+    # never raised by any fit: the committed shift is negative, so the line above holds by its sign alone
+    raising = integrity.AreaCorrection(corr.slope, abs(corr.shift) + 1.0)
+    assert raising(0.5, integrity.search_scale(city)) == 0.5  # its sigmoid there is above 0.5: the min holds it
+    assert all(raising(float(p), integrity.search_scale(city)) <= p + 1e-12 for p in ps)
     assert all(b >= a - 1e-12 for a, b in zip(lowered, lowered[1:]))  # monotone: hypotheses stay below
     # a city-wide search of a fix the table calls sure is less sure: a 25 km2 map holds look-alikes
     # a 500 m window does not
