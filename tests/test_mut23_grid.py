@@ -185,3 +185,9 @@ def test_an_extent_slightly_off_whole_pixels_is_refused():
     with pytest.raises(ValueError, match="whole number"):
         MapFrame((0.0, 0.0, 10.01, 10.0), 0.5)
     assert MapFrame((0.0, 0.0, 10.0, 10.0), 0.5).shape == (20, 20)
+
+
+def test_the_inverse_of_a_pose_facing_west_keeps_its_yaw_in_range():
+    """GEO08 (the audit's "differs only at yaw = -pi exactly"): yaws lie in [-pi, pi), and -(-pi) is pi."""
+    assert Pose2D(0.0, 0.0, -math.pi).inverse().yaw == -math.pi
+    assert Pose2D(3.0, 4.0, 0.5).inverse().yaw == pytest.approx(-0.5)

@@ -80,3 +80,16 @@ def test_a_boolean_probability_is_refused_naming_its_key(tmp_path, bad, key):
     with pytest.raises(InputError) as e:
         read_predictions(f)
     assert e.value.key == key and e.value.line == 1
+
+
+def test_the_writer_s_done_holds_the_lines_written_since_without_their_extra_keys(tmp_path):
+    """DSP18 (no caller reads ``done`` after writing today; the docstring promises it): a line written is done,
+    held with the format's keys only."""
+    with PredictionWriter(tmp_path / "predictions.jsonl", digests={"a": "d1"}) as w:
+        w.write(Prediction("a", (0, 0), Pose2D(1.0, 2.0, 0.0), p_2m=0.4, extra={"cell_scores": [[0.1]]}))
+        assert set(w.done) == {"a"} and w.done["a"].extra == {} and w.done["a"].p_2m == 0.4
+    again = PredictionWriter(tmp_path / "predictions.jsonl")
+    again.close()
+    assert set(again.done) == {"a"} and again.done["a"].extra == {}
+    written = read_predictions(tmp_path / "predictions.jsonl")["a"]
+    assert written.extra == {"cell_scores": [[0.1]], "sample_digest": "d1"}
