@@ -151,3 +151,39 @@ def test_n_predicted_counts_the_scored_ids_only(tmp_path):
     assert m["n_samples"] == 1 and m["n_predicted"] == 1 and [s.id for s in per] == [d.samples[0].id]
     m, _ = score(d, {k: preds[k] for k in list(preds)[:3]})
     assert m["n_samples"] == 4 and m["n_predicted"] == 3
+
+
+def test_the_independent_scorer_agrees_on_the_cases_that_tell_the_rules_apart(tmp_path):
+    """test_metrics' independent scorer, on predictions made to sit where the rules differ (its planted run never
+    does): cells two rows or two columns off the truth's, diagonal neighbours, poses exactly 1, 2, 5 and 10 m off,
+    headings exactly at the recall thresholds, a declined line with a pose."""
+    import json
+
+    from test_metrics import independent_scores
+    from test_pipeline import make_planted_dataset
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.metrics import score_files
+
+    make_planted_dataset(tmp_path / "ds", n=8, seed=5)
+    d = Dataset(tmp_path / "ds")
+    shifts = [(2, 0), (0, 2), (-2, 0), (1, 1), (1, -1), (0, -2), (0, 0), (2, 2)]
+    dists = [1.0, 2.0, 5.0, 10.0, 2.0, 0.0, 1.0, 2.0]
+    lines = []
+    for s, (dr, dc), dist in zip(d.samples, shifts, dists):
+        g, t = d.grid(s), s.pose
+        r, c = g.cell_of(t.xy)
+        r, c = min(max(r + dr, 0), g.rows - 1), min(max(c + dc, 0), g.cols - 1)
+        # a pose exactly dist m east or west of the truth in floats (x + d - x is not always d)
+        x = next((t.x + sign * dist for sign in (1.0, -1.0) if abs((t.x + sign * dist) - t.x) == dist), None)
+        assert x is not None
+        yaw = t.yaw + math.radians(dist / 2.0)
+        lines.append({"id": s.id, "cell": [r, c], "pose": {"x": x, "y": t.y, "yaw": yaw}, "ok": s.id != "s005"})
+    (tmp_path / "p.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    ours = score_files(tmp_path / "ds", tmp_path / "p.jsonl")["splits"]
+    theirs = independent_scores(tmp_path / "ds", tmp_path / "p.jsonl")
+    for split, want in theirs.items():
+        for key, value in want.items():
+            assert ours[split][key] == (pytest.approx(value) if isinstance(value, float) else value), (split, key)
+    o = ours["overall"]
+    assert 0.0 < o["top3x3"] < 1.0 and o["recall_m"]["2"] > o["recall_m"]["1"] > 0.0
