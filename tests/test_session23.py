@@ -67,6 +67,7 @@ def test_a_localizer_holds_one_map_index_whichever_path_built_it(tmp_path):
     by_map = loc.localize_map(inputs, m, ds.grid(s), history=history)
     assert by_map.pose == first.pose and by_map.p_2m == first.p_2m and by_map.timings["index"] > 0
     assert loc._cache.maps.index is not held and loc._cache.maps.key.startswith("raster:")
+    assert loc._cache.window is None and loc._cache.index is None  # its view of the old index went too
     again = loc.localize_map(inputs, m, ds.grid(s), history=history)
     assert again.pose == first.pose and again.timings["index"] == 0  # kept
     second = loc.localize_sample(ds, t)
@@ -74,6 +75,9 @@ def test_a_localizer_holds_one_map_index_whichever_path_built_it(tmp_path):
     assert second.pose == Localizer(resolve("fast")[1]).localize_sample(ds, t).pose
     back = loc.localize_map(inputs, m, ds.grid(s), history=history)
     assert back.pose == first.pose and back.timings["index"] > 0  # rebuilt: it was not kept beside
+    loc.localize_sample(ds, t)
+    fresh_window = loc.localize_sample(ds, t, reuse_window=False)  # as the debug bundle asks: the map's index stays
+    assert fresh_window.timings["index"] == 0 and fresh_window.pose == second.pose
 
 
 def test_auto_takes_a_sensor_bev_s_p_2m_from_the_lidar_family_s_table(tmp_path):
