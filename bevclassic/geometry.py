@@ -21,12 +21,12 @@ subtracts the half pixel.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ._checks import finite_number, is_finite_number
 from .errors import InputError
 
 __all__ = [
@@ -110,7 +110,7 @@ class Pose2D:
     def __post_init__(self):
         for name in ("x", "y", "yaw"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
+            if not is_finite_number(v):  # True is no coordinate; an int past float range no error of its own
                 raise ValueError(f"Pose2D.{name} must be a finite number, got {v!r}")
             object.__setattr__(self, name, float(v))
 
@@ -139,11 +139,7 @@ class Pose2D:
         for name in ("x", "y", "yaw"):
             if name not in d:
                 raise InputError("missing required key", file=file, line=line, key=f"{key}.{name}")
-            v = d[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise InputError(f"must be a finite number, got {v!r}", file=file, line=line,
-                                 key=f"{key}.{name}")
-            vals.append(float(v))
+            vals.append(finite_number(d[name], file=file, line=line, key=f"{key}.{name}"))
         return cls(*vals)
 
     def to_dict(self) -> dict:
@@ -194,15 +190,14 @@ def four_numbers(v, what: str) -> tuple[float, float, float, float]:
     if not isinstance(v, (str, bytes, Mapping)) and isinstance(v, Iterable):
         items = list(v)
     if (items is None or len(items) != 4
-            or not all(isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x) for x in items)):
+            or not all(is_finite_number(x) for x in items)):
         raise ValueError(f"{what} must be 4 finite numbers (x_min, y_min, x_max, y_max), got {v!r:.80}")
     return tuple(float(x) for x in items)
 
 
 def _check_res(resolution: float) -> float:
-    # numbers.Real: numpy's float32 / int64 too; a string ("0.5") or a bool is no resolution
-    if not (isinstance(resolution, numbers.Real) and not isinstance(resolution, bool) and math.isfinite(resolution)
-            and resolution > 0):
+    # numpy's float32 / int64 too; a string ("0.5") or a bool is no resolution
+    if not is_finite_number(resolution, positive=True):
         raise ValueError(f"resolution must be a positive finite number, got {resolution!r}")
     return float(resolution)
 

@@ -30,6 +30,17 @@ class Limit:
         return self.default if value is None or not value.strip() else self.parse(value, self.env)
 
 
+def number_of_text(value: Any) -> Any:
+    """A limit's text (an environment variable's, ``" 512 "``) as its float; anything else, or text that is no
+    number, as it is, for the limit's parser to refuse by name."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def overrides() -> dict[str, str]:
     """The limits set in this process, as the environment variables that give a child process the same
     (eval's pool workers are spawned: a limit set with ``set_max_raster_mb`` is this process's only)."""

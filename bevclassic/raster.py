@@ -22,9 +22,10 @@ from typing import Sequence
 
 import numpy as np
 
+from ._checks import is_finite_number
 from .errors import InputError
 from .geometry import QUERY_M, EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
-from .limits import Limit
+from .limits import Limit, number_of_text
 
 __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
@@ -60,18 +61,16 @@ class RasterTooLargeError(InputError):
 
 def positive_finite(value, *, what: str, key: str | None = None) -> float:
     """``value`` as a positive finite float, else an :class:`InputError` naming ``key``
-    ("{what} must be a positive number, got ...")."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        v = float("nan")
-    if not (math.isfinite(v) and v > 0):
+    ("{what} must be a positive number, got ..."). A bool or a string is no number (``True`` drew a 1 m
+    cell, ``"0.5"`` passed as 0.5): a limit read from the environment converts its text first
+    (:func:`~bevclassic.limits.number_of_text`)."""
+    if not is_finite_number(value, positive=True):
         raise InputError(f"{what} must be a positive number, got {value!r}", key=key)
-    return v
+    return float(value)
 
 
 def _valid_limit(v, where: str) -> float:
-    return positive_finite(v, what="the raster-size limit (MiB)", key=where)
+    return positive_finite(number_of_text(v), what="the raster-size limit (MiB)", key=where)
 
 
 _RASTER_LIMIT = Limit(MAX_RASTER_ENV, DEFAULT_MAX_RASTER_MB, _valid_limit)

@@ -71,6 +71,7 @@ from typing import Literal
 
 import numpy as np
 
+from .._checks import is_finite_number
 from ..config import check_options, option
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
 from ..grid import SearchGrid
@@ -795,7 +796,7 @@ class CorrelationAligner:
                     close = difflib.get_close_matches(str(k), CLASSES, n=1)
                     hint = f"; did you mean '{close[0]}'?" if close else ""
                     raise ValueError(f"class_weights: unknown class {k!r}{hint} (classes: {', '.join(CLASSES)})")
-                if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+                if not is_finite_number(v) or v < 0:  # check_options has checked the range, not the type
                     raise ValueError(f"class_weights[{k!r}] must be a number >= 0, got {v!r}")
             if not any(self.class_weights.get(c, 1.0) > 0 for c in CLASSES):
                 # every sample would decline with "best correlation 0.000 <= 0: the query does not match"

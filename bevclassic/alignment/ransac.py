@@ -13,10 +13,11 @@ millimetre; the other two take pixel coordinates as given.
 """
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import numpy as np
+
+from .._checks import is_finite_number
 
 __all__ = ["ransac_fit", "rigid_fit"]
 
@@ -52,7 +53,7 @@ def ransac_fit(src: np.ndarray, dst: np.ndarray, *, model: Literal["similarity",
     """
     import cv2
 
-    if not (threshold > 0 and math.isfinite(threshold)):
+    if not is_finite_number(threshold, positive=True):
         raise ValueError(f"threshold must be a positive distance, got {threshold!r}")
     if isinstance(iterations, bool) or int(iterations) != iterations or iterations < 1:
         raise ValueError(f"iterations must be a whole number >= 1, got {iterations!r}")

@@ -26,6 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .._checks import is_finite_number
 from .._optional import require
 from ..geometry import Pose2D, wrap_angle
 from .accumulate import accumulate
@@ -62,9 +63,9 @@ class IcpConfig:
     def __post_init__(self):
         for name in ("voxel_m", "normal_radius_m", "max_range_m", "max_step_m"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if not is_finite_number(v, positive=True):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if not self.max_distances_m or not all(math.isfinite(d) and d > 0 for d in self.max_distances_m):
+        if not self.max_distances_m or not all(is_finite_number(d, positive=True) for d in self.max_distances_m):
             raise ValueError(f"max_distances_m must be positive distances, got {self.max_distances_m!r}")
         if not 0.0 <= self.min_fitness <= 1.0:
             raise ValueError(f"min_fitness must be in [0, 1], got {self.min_fitness!r}")

@@ -20,7 +20,7 @@ import os
 from pathlib import Path
 
 from ..errors import InputError
-from ..limits import Limit
+from ..limits import Limit, number_of_text
 from ..raster import positive_finite
 
 __all__ = ["MAX_MAP_FILE_ENV", "DEFAULT_MAX_MAP_FILE_MB", "check_map_file_size"]
@@ -34,7 +34,7 @@ DEFAULT_MAX_MAP_FILE_MB = 512.0
 
 
 _LIMIT = Limit(MAX_MAP_FILE_ENV, DEFAULT_MAX_MAP_FILE_MB,
-               lambda v, where: positive_finite(v, what="the map-file size limit (MiB)", key=where))
+               lambda v, where: positive_finite(number_of_text(v), what="the map-file size limit (MiB)", key=where))
 
 
 def check_map_file_size(path: str | Path, *, kept: str = "parsed whole (~10x its size in memory)") -> None:

@@ -1,10 +1,10 @@
 """Shared helpers of the JSON-based readers."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any, Mapping
 
+from .._checks import is_finite_number
 from .._io import load_json as _load_json
 from ..errors import InputError
 
@@ -26,16 +26,6 @@ def require_key(d: Any, key: str, *, file, where: str) -> Any:
     return d[key]
 
 
-def finite_number(v: Any) -> bool:
-    """A JSON number that is a coordinate: not a string, not a boolean, not NaN or infinite."""
-    if not isinstance(v, (int, float)) or isinstance(v, bool):
-        return False
-    try:
-        return math.isfinite(v)
-    except OverflowError:  # an integer of hundreds of digits: no float holds it
-        return False
-
-
 def xy_list(points: Any, *, file, key: str) -> list[tuple[float, float]]:
     """``[{"x":..,"y":..}, ...]`` or ``[[x, y(, z)], ...]`` -> list of (x, y)."""
     if not isinstance(points, list):
@@ -52,7 +42,7 @@ def xy_list(points: Any, *, file, key: str) -> list[tuple[float, float]]:
             raise InputError(f"bad point {p!r}", file=file, key=f"{key}[{i}]")
         # "5294.97" or true would be converted silently, and a NaN of a lane no one draws would reach
         # its centre line (the poses a dataset builder drives along)
-        if not all(map(finite_number, xy)):
+        if not all(map(is_finite_number, xy)):
             raise InputError(f"coordinates must be finite numbers, got {list(xy)!r}", file=file, key=f"{key}[{i}]")
         out.append((float(xy[0]), float(xy[1])))
     return out

@@ -37,9 +37,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping
 
+from .._checks import is_finite_number
 from ..errors import InputError
 from ..raster import CLASSES
-from ._json import finite_number, load_json
+from ._json import load_json
 from .model import VectorMap, make_area, make_line
 
 __all__ = ["read_geojson", "DEFAULT_CLASS_MAP"]
@@ -224,7 +225,7 @@ def _positions(items):
     one is named when projected, or by the polygon and line checks of :mod:`.model` in a file of metres)."""
     def walk(c, key):
         if c and not isinstance(c[0], list):
-            if len(c) >= 2 and all(finite_number(v) for v in c[:2]):
+            if len(c) >= 2 and all(is_finite_number(v) for v in c[:2]):
                 yield key, c[:2]
         else:
             for i, x in enumerate(c):
@@ -341,7 +342,7 @@ def _nested(point, name: str, projection, path):
         if not isinstance(c, list):  # a string recursed on its own characters: RecursionError
             raise InputError(f"expected a list of positions, got {c!r:.40}", file=path, key=key)
         if c and not isinstance(c[0], list):
-            if len(c) < 2 or not all(finite_number(v) for v in c[:2]):
+            if len(c) < 2 or not all(is_finite_number(v) for v in c[:2]):
                 raise InputError(f"a position must be [x, y] finite numbers, got {c!r:.60}", file=path, key=key)
             return point(c)
         return [project(x, f"{key}[{i}]") for i, x in enumerate(c)]

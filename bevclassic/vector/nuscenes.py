@@ -25,8 +25,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from .._checks import is_finite_number
 from ..errors import InputError
-from ._json import finite_number, load_json, require_key
+from ._json import load_json, require_key
 from .model import VectorMap, make_area, make_line
 
 __all__ = ["read_nuscenes_map", "NUSCENES_LAYERS"]
@@ -66,7 +67,7 @@ def read_nuscenes_map(path: str | Path, *, layers: tuple[str, ...] = tuple(NUSCE
             nodes[n["token"]] = (float(xy[0]), float(xy[1]))
         except (KeyError, TypeError, ValueError):
             raise InputError("node needs token, x, y", file=path, key=f"node[{i}]") from None
-        if not all(map(finite_number, xy)):  # "12.5" / true were converted silently
+        if not all(map(is_finite_number, xy)):  # "12.5" / true were converted silently
             raise InputError(f"node coordinates must be finite numbers, got {list(xy)!r}", file=path,
                              key=f"node[{i}]")
     lines = {ln.get("token"): ln for ln in d.get("line", []) if isinstance(ln, dict)}

@@ -90,8 +90,6 @@ def window_frame(window: Sequence[float], resolution: float, *, map_bounds: Sequ
         w = four_numbers(window, "window")
     except (TypeError, ValueError) as e:
         raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1: {e}", key=key) from None
-    if not all(math.isfinite(v) for v in w):
-        raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1, got {list(w)}", key=key)
     x0, y0, x1, y1 = w
     if not (x1 > x0 and y1 > y0):
         raise InputError(f"window [{x0:g}, {y0:g}, {x1:g}, {y1:g}] is inverted or empty: "

@@ -1,0 +1,67 @@
+"""Session 23's leftovers (eval/results/tidy23_notes.md): the last copies of shared checks, helpers and imports.
+Each test fails on the code before its change."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bevclassic.errors import InputError
+
+
+# --- review22a #18: one "finite number, not a bool or string" check -----------------------------------------
+def test_a_pose_reads_any_finite_number_and_refuses_an_integer_past_float_range_by_name():
+    from bevclassic.geometry import Pose2D
+
+    # numpy's integers are numbers, as they are for the dataset reader and the grid
+    assert Pose2D.from_dict({"x": np.int64(3), "y": 1.5, "yaw": 0}) == Pose2D(3.0, 1.5, 0.0)
+    # math.isfinite(10 ** 400) raised OverflowError, a traceback instead of the key
+    with pytest.raises(InputError) as e:
+        Pose2D.from_dict({"x": 10 ** 400, "y": 0, "yaw": 0}, file="s.jsonl", line=4)
+    assert e.value.key == "pose.x" and e.value.line == 4 and "finite number" in e.value.reason
+    for bad in (True, "1.0", math.nan):
+        with pytest.raises(ValueError, match="finite number"):
+            Pose2D(bad, 0.0, 0.0)  # True was the pose x = 1
+
+
+@pytest.mark.parametrize("value", [True, "0.5", math.inf, 0, -1])
+def test_a_positive_number_for_a_raster_is_no_bool_and_no_text(value):
+    from bevclassic.builders.from_map import check_cell_m
+    from bevclassic.vector.rasterize import check_resolution
+
+    # positive_finite took True as 1.0 and "0.5" as 0.5, where every other reader refuses them
+    with pytest.raises(InputError) as e:
+        check_resolution(value, key="--res")
+    assert e.value.key == "--res" and "positive number" in e.value.reason
+    with pytest.raises(InputError):
+        check_cell_m(value, 0.5)
+    assert check_resolution(np.float32(0.5)) == 0.5
+
+
+def test_a_limit_from_the_environment_is_still_read_from_its_text(monkeypatch):
+    from bevclassic.raster import MAX_RASTER_ENV, max_raster_mb
+    from bevclassic.vector._file_limit import MAX_MAP_FILE_ENV, _LIMIT
+
+    monkeypatch.setenv(MAX_RASTER_ENV, " 512 ")
+    assert max_raster_mb() == 512.0
+    monkeypatch.setenv(MAX_MAP_FILE_ENV, "64")
+    assert _LIMIT.get() == 64.0
+    monkeypatch.setenv(MAX_RASTER_ENV, "lots")
+    with pytest.raises(InputError) as e:
+        max_raster_mb()
+    assert e.value.key == MAX_RASTER_ENV and "'lots'" in e.value.reason
+
+
+def test_icp_and_ransac_settings_are_numbers_not_bools():
+    from bevclassic.alignment.ransac import ransac_fit
+    from bevclassic.lidar.icp import IcpConfig
+
+    with pytest.raises(ValueError, match="voxel_m"):
+        IcpConfig(voxel_m=True)
+    with pytest.raises(ValueError, match="max_distances_m"):
+        IcpConfig(max_distances_m=(3.0, "1"))  # a TypeError from math.isfinite("1")
+    assert IcpConfig(voxel_m=np.float64(0.5)).voxel_m == 0.5
+    pts = np.zeros((4, 2))
+    with pytest.raises(ValueError, match="threshold"):
+        ransac_fit(pts, pts, model="rigid", threshold=True, iterations=10)
