@@ -32,7 +32,7 @@ from .errors import InputError
 __all__ = [
     "Pose2D", "MapFrame", "EgoFrame", "wrap_angle", "angle_diff", "warp_layers",
     "pixel_transform", "CV_FROM_CONTINUOUS", "cv_from_continuous", "grid_steps", "SNAP_EPS", "rotated_stack",
-    "rigid_transform_problem", "intrinsics_problem", "QUERY_M",
+    "rigid_transform_problem", "intrinsics_problem", "QUERY_M", "bounds_within",
 ]
 
 # continuous (corner) pixel coordinates -> OpenCV (centre) pixel coordinates
@@ -218,6 +218,14 @@ _ROUNDING = {"down": lambda f: math.floor(f + SNAP_EPS), "up": lambda f: math.ce
              "nearest": round}
 
 
+def bounds_within(inner: Iterable[float], outer: Iterable[float], tol: float = 1e-6) -> bool:
+    """Whether the box ``inner`` (x_min, y_min, x_max, y_max) lies inside ``outer``, up to ``tol`` metres (a
+    window read from a file as 499.99999999 of a 500 m map is inside it). The one inside-the-map test: a frame's
+    (:meth:`MapFrame.contains`) and an index's, which holds its map's bounds but no pixel size."""
+    a, b = tuple(outer), tuple(inner)
+    return b[0] >= a[0] - tol and b[1] >= a[1] - tol and b[2] <= a[2] + tol and b[3] <= a[3] + tol
+
+
 def grid_steps(value: float, origin: float, resolution: float, how: str) -> int:
     """Whole pixels of ``resolution`` from ``origin`` to ``value`` along one axis.
 
@@ -350,9 +358,7 @@ class MapFrame(_PixelGrid):
         return self.to_world(np.stack([np.asarray(col) + 0.5, np.asarray(row) + 0.5], -1))
 
     def contains(self, bounds: Iterable[float], tol: float = 1e-6) -> bool:
-        a = self.bounds
-        b = tuple(bounds)
-        return (b[0] >= a[0] - tol and b[1] >= a[1] - tol and b[2] <= a[2] + tol and b[3] <= a[3] + tol)
+        return bounds_within(bounds, self.bounds, tol)
 
     def crop_slices(self, bounds) -> tuple[slice, slice, "MapFrame"]:
         """Row/col slices of the pixels covering ``bounds`` and the frame of that crop.

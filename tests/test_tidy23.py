@@ -65,3 +65,22 @@ def test_icp_and_ransac_settings_are_numbers_not_bools():
     pts = np.zeros((4, 2))
     with pytest.raises(ValueError, match="threshold"):
         ransac_fit(pts, pts, model="rigid", threshold=True, iterations=10)
+
+
+# --- review22a #9: one inside-the-map test for a frame and for an index (which holds no pixel size) ---------
+def test_a_window_a_rounding_past_the_map_is_inside_it_for_the_frame_and_the_index_alike():
+    from bevclassic.geometry import MapFrame, bounds_within
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+    from bevclassic.retrieval.pyramid_index import PyramidMapIndex
+    from bevclassic.grid import SearchGrid
+
+    frame = MapFrame((0.0, 0.0, 500.0, 500.0), 0.5)
+    for over, inside in ((5e-7, True), (5e-6, False)):
+        window = (0.0, -over, 500.0 + over, 500.0)
+        assert bounds_within(window, frame.bounds) is inside and frame.contains(window) is inside
+    r = PyramidRetriever(PyramidRetriever.Config())
+    index = PyramidMapIndex.__new__(PyramidMapIndex)  # only its bounds and channels are read before the test
+    object.__setattr__(index, "map_bounds", frame.bounds)
+    object.__setattr__(index, "channels", tuple(s.name for s in r.specs))
+    with pytest.raises(InputError, match="not inside the indexed map"):
+        r.view(index, SearchGrid((0.0, -5e-6, 500.0, 500.0), 10))

@@ -62,6 +62,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from ..config import check_options, option
 from ..errors import InputError
+from ..geometry import bounds_within
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -337,9 +338,7 @@ class PyramidRetriever:
         """The index of one window, sliced out of :meth:`prepare_map` (no rebuild)."""
         cfg = self.config
         C.check_channels(map_index.channels, [s.name for s in self.specs])
-        mx0, my0, mx1, my1 = map_index.map_bounds
-        x0, y0, x1, y1 = grid.window
-        if x0 < mx0 - 1e-6 or y0 < my0 - 1e-6 or x1 > mx1 + 1e-6 or y1 > my1 + 1e-6:
+        if not bounds_within(grid.window, map_index.map_bounds):
             raise InputError(f"window {list(grid.window)} is not inside the indexed map {list(map_index.map_bounds)}",
                              key="window")
         sc = F.template_size(cfg.coarse_resolution, cfg.radius_m)
