@@ -84,3 +84,29 @@ def test_a_window_a_rounding_past_the_map_is_inside_it_for_the_frame_and_the_ind
     object.__setattr__(index, "channels", tuple(s.name for s in r.specs))
     with pytest.raises(InputError, match="not inside the indexed map"):
         r.view(index, SearchGrid((0.0, -5e-6, 500.0, 500.0), 10))
+
+
+# --- review22a #29: a simulated sweep streams into the one atomic writer ------------------------------------
+def test_a_simulated_sweep_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    import io
+
+    from bevclassic.lidar.io import PointCloud
+    from bevclassic.lidar.simulate import _save_npy
+
+    rng = np.random.default_rng(0)
+    cloud = PointCloud(rng.normal(size=(500, 3)).astype(np.float32), intensity=rng.random(500).astype(np.float32))
+    path = tmp_path / "sensors" / "s0.npy"
+    _save_npy(path, cloud)
+    want = io.BytesIO()
+    np.save(want, np.c_[cloud.xyz, cloud.intensity, np.zeros(500, np.float32)].astype(np.float32))
+    assert path.read_bytes() == want.getvalue()
+
+    def torn(f, arr):  # half a file, then a full disk
+        f.write(b"\x93NUMPY half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "save", torn)
+    with pytest.raises(OSError) as e:
+        _save_npy(path, PointCloud(np.zeros((3, 3), np.float32)))
+    assert str(path) in str(e.value)
+    assert path.read_bytes() == want.getvalue() and [p.name for p in path.parent.iterdir()] == ["s0.npy"]

@@ -179,16 +179,14 @@ def _save_npy(path: Path, cloud: PointCloud) -> None:
     inten = cloud.intensity if cloud.intensity is not None else np.zeros(len(cloud), np.float32)
     ring = cloud.ring if cloud.ring is not None else np.zeros(len(cloud), np.int16)
     arr = np.c_[cloud.xyz, inten, ring.astype(np.float32)].astype(np.float32)
-    import io
-
-    from .._io import atomic_write_bytes
+    from .._io import atomic_writer
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    np.save(buf, arr)
-    # written whole through the library's one atomic writer: a fixed temp name let two writers of one sweep
-    # collide, and a failed save left the temp file; no fsync, as the dataset's other files (raster.write_image)
-    atomic_write_bytes(path, buf.getvalue(), sync=False)
+    # streamed through the library's one atomic writer (no second copy of the ~2 MB sweep in memory): a fixed
+    # temp name let two writers of one sweep collide, and a failed save left the temp file; no fsync, as the
+    # dataset's other files (raster.write_image)
+    with atomic_writer(path, sync=False) as f:
+        np.save(f, arr)
 
 
 def write_sensor_files(root: str | Path, name: str, cloud: PointCloud, *,
