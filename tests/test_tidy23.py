@@ -110,3 +110,22 @@ def test_a_simulated_sweep_is_written_whole_or_not_at_all(tmp_path, monkeypatch)
         _save_npy(path, PointCloud(np.zeros((3, 3), np.float32)))
     assert str(path) in str(e.value)
     assert path.read_bytes() == want.getvalue() and [p.name for p in path.parent.iterdir()] == ["s0.npy"]
+
+
+# --- review22a #22: shapely loads with the vector functions that use it, not with the package ---------------
+def test_importing_the_vector_package_does_not_load_shapely():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys, bevclassic.vector, bevclassic.vector.osm, bevclassic.vector.lanelet2, bevclassic.vector.demo; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'shapely'))")
+    root = str(Path(__file__).resolve().parents[1])
+    out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True, cwd=root,
+                         env={**os.environ, "PYTHONPATH": root}).stdout
+    assert out.strip() == "[]", out
+    from bevclassic.vector.demo import demo_map
+
+    vmap = demo_map()  # and each function finds it when it needs it
+    assert vmap.area("drivable_area").area > 0 and vmap.query((290.0, 290.0, 310.0, 310.0))

@@ -1,8 +1,12 @@
 """Small polyline helpers shared by the readers whose lanes come as left/right bounds."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from shapely.geometry import LineString
+
+if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
+    from shapely.geometry import LineString
 
 __all__ = ["orient_pair", "centerline"]
 
@@ -20,6 +24,8 @@ def orient_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
 
 def centerline(left: np.ndarray, right: np.ndarray, n: int = 20) -> LineString:
     """Midline of two same-oriented bounds, both resampled to ``n`` points by arc length."""
+    from shapely.geometry import LineString
+
     def resample(p):
         seg = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
         t = np.linspace(0.0, seg[-1], n)

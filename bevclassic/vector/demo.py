@@ -9,8 +9,6 @@ in the repository were made from it::
 """
 from __future__ import annotations
 
-from shapely.geometry import LineString, box
-
 from .model import VectorMap, make_area, make_line
 
 __all__ = ["demo_map"]
@@ -18,6 +16,8 @@ __all__ = ["demo_map"]
 
 def demo_map() -> VectorMap:
     """The demo district as a :class:`VectorMap` (frame ``demo``, metres, origin south-west)."""
+    from shapely.geometry import LineString, box
+
     feats = []
     cx, cy, half = 300.0, 300.0, 8.0          # junction centre, avenue half-width (4 x 4 m lanes)
 

@@ -31,16 +31,17 @@ from __future__ import annotations
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import shapely
-from shapely.geometry import LineString, Polygon
-from shapely.ops import linemerge, polygonize
 
 from ..errors import InputError
 from ..geodesy import Projection, projection_for
 from ._lines import centerline, orient_pair
 from .model import VectorMap, make_area, make_line
+
+if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
+    from shapely.geometry import Polygon
 
 __all__ = ["read_lanelet2"]
 
@@ -57,6 +58,8 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
     projection : a :class:`~bevclassic.geodesy.Projection`, or the ``kind`` for
         :func:`~bevclassic.geodesy.projection_for` ("auto", "utm", "tmerc").
     """
+    from shapely.geometry import LineString
+
     path = Path(path)
     src = str(path)
     if not path.is_file():
@@ -271,6 +274,10 @@ def _deleted(element) -> bool:
 def _assemble(outer: list[np.ndarray], inner: list[np.ndarray], *, rid: str, src: str,
               repairs: list[str]) -> list[Polygon]:
     """Join the outer and inner ways of an OSM multipolygon into polygons with holes."""
+    import shapely
+    from shapely.geometry import LineString, Polygon
+    from shapely.ops import linemerge, polygonize
+
     def rings(parts: list[np.ndarray], role: str) -> list[Polygon]:
         lines = [LineString(p) for p in parts if len(p) >= 2]
         merged = linemerge(lines) if len(lines) > 1 else (lines[0] if lines else LineString())

@@ -20,14 +20,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence, Union
+from typing import TYPE_CHECKING, Iterable, Sequence, Union
 
 import numpy as np
-import shapely
-from shapely.geometry import LineString, MultiPolygon, Polygon
 
 from ..errors import InputError
 from ..raster import CLASSES
+
+if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
+    import shapely
+    from shapely.geometry import LineString, MultiPolygon, Polygon
 
 __all__ = [
     "AreaFeature", "LineFeature", "Feature", "VectorMap", "make_area", "make_area_from_geometry", "make_line",
@@ -150,6 +152,8 @@ class VectorMap:
     # -- queries ----------------------------------------------------------------------
     def query(self, bounds) -> list[Feature]:
         """Features whose bounding box meets ``bounds`` (x_min, y_min, x_max, y_max)."""
+        import shapely
+
         tree = self.__dict__.get("_tree")
         if tree is None:
             tree = shapely.STRtree([f.geometry for f in self.features])
@@ -174,6 +178,9 @@ class VectorMap:
 
     def area(self, cls: str) -> shapely.Geometry:
         """Union of the areas of ``cls`` (lines buffered by half their width)."""
+        import shapely
+        from shapely.geometry import Polygon
+
         geoms = [f.geometry if isinstance(f, AreaFeature) else
                  f.geometry.buffer(f.width_m / 2, cap_style="flat") for f in self.of_class(cls)]
         return shapely.union_all(geoms) if geoms else Polygon()
@@ -242,6 +249,9 @@ def make_area(exterior: Sequence, holes: Iterable[Sequence] = (), *, id: str, cl
         Fewer than 3 distinct points, NaN coordinates, or a self-intersection when no
         ``repairs`` list is given; the message names the file and the element id.
     """
+    import shapely
+    from shapely.geometry import Polygon
+
     src = str(source) if source is not None else None
     ext = _ring(exterior, source=src, key=id, what="polygon exterior")
     hole_rings = []
@@ -272,6 +282,8 @@ def make_area_from_geometry(geom, *, id: str, cls: str, source: str | Path | Non
     """An :class:`AreaFeature` from a shapely (Multi)Polygon that a reader built itself (e.g.
     a buffered centreline): kept as it is when valid, else repaired like :func:`make_area`;
     None when it has no area (recorded in ``repairs``)."""
+    import shapely
+
     src = str(source) if source is not None else None
     g = _polygonal(geom)
     if not g.is_empty and not g.is_valid:
@@ -291,6 +303,8 @@ def make_area_from_geometry(geom, *, id: str, cls: str, source: str | Path | Non
 
 def _polygonal(g) -> Polygon | MultiPolygon:
     """The polygonal part of a geometry (make_valid may return collections with lines)."""
+    from shapely.geometry import MultiPolygon, Polygon
+
     if isinstance(g, (Polygon, MultiPolygon)):
         return g
     parts = [p for p in getattr(g, "geoms", []) if isinstance(p, (Polygon, MultiPolygon))]
@@ -309,6 +323,8 @@ def make_line(points: Sequence, *, id: str, cls: str, width_m: float | None = No
     InputError
         Fewer than 2 distinct points, NaN coordinates, or a width not in (0, LINE_MAX_WIDTH_M].
     """
+    from shapely.geometry import LineString
+
     src = str(source) if source is not None else None
     a = _coords(points, source=src, key=id, what="polyline")
     if len(np.unique(a, axis=0)) < 2:

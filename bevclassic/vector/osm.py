@@ -78,15 +78,17 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import shapely
-from shapely.geometry import LineString, Polygon
 
 from .._io import byte_windows
 from ..errors import InputError
 from ..geodesy import Projection, projection_for
 from .model import LINE_WIDTH_M, VectorMap, make_area, make_area_from_geometry, make_line
+
+if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
+    from shapely.geometry import LineString
 
 __all__ = ["read_osm", "ROAD_WIDTH_M", "LANE_WIDTH_M", "WALK_WIDTH_M", "CROSSING_DEPTH_M", "OSM_SUFFIXES"]
 
@@ -308,6 +310,7 @@ def _collect(path: Path, note, notes: dict[str, int], *, signal_stop_lines: bool
     skipped counted in ``notes`` (through ``note``). A value libosmium refuses is an InputError naming the
     file, and in a plain ``.osm`` the line and the element."""
     import osmium
+    import shapely
 
     osm = _Collected()
     roads, walks, crossings_w, areas, special = osm.roads, osm.walks, osm.crossings, osm.areas, osm.special
@@ -412,6 +415,8 @@ def _project(osm: _Collected, projection, path: Path):
     """One projection for everything drawn (``projection``, or the one :func:`~bevclassic.geodesy.projection_for`
     picks for all the collected points): sets each road's ``xy``; returns (projection, the walkways' xy, the
     crossing ways' xy), in their order. The way vertices go through one pyproj call."""
+    import shapely
+
     parts = [r.lonlat for r in osm.roads] + [w[1] for w in osm.walks] + [c[1] for c in osm.crossings]
     parts += [shapely.get_coordinates(g) for _, _, g in osm.areas]
     parts += [np.array([[0.0, 0.0]])[:0]]
@@ -433,6 +438,8 @@ def _project(osm: _Collected, projection, path: Path):
 def _road_features(roads: list[_Road], right: float, src: str, repairs: list) -> tuple[list, list]:
     """(features, lane centrelines) of the roads: each carriageway, its sidewalks and, on a two-way road of
     two lanes or more, its centre divider."""
+    from shapely.geometry import LineString
+
     features, lanes_out = [], []
     for r in roads:
         line = LineString(r.xy)
@@ -459,6 +466,8 @@ def _road_features(roads: list[_Road], right: float, src: str, repairs: list) ->
 
 def _walk_features(walks, walk_xy, src: str, repairs: list) -> list:
     """The walkway ways as walkway areas of their width."""
+    from shapely.geometry import LineString
+
     features = []
     for (wid, _, w), xy in zip(walks, walk_xy):
         line = LineString(xy)
@@ -472,6 +481,8 @@ def _walk_features(walks, walk_xy, src: str, repairs: list) -> list:
 
 def _area_features(areas, proj: Projection, src: str, repairs: list) -> list:
     """The tagged areas (car parks, pedestrian areas), projected."""
+    import shapely
+
     def fwd(lonlat):
         return proj.forward(lonlat[:, 1], lonlat[:, 0])
 
@@ -485,6 +496,9 @@ def _area_features(areas, proj: Projection, src: str, repairs: list) -> list:
 
 def _crossing_features(crossings, crossing_xy, drawn: list, note, src: str, repairs: list) -> list:
     """The crossing ways as bands across the carriageways among ``drawn`` that they meet."""
+    import shapely
+    from shapely.geometry import LineString, Polygon
+
     road_polys = [f.geometry for f in drawn if f.cls == "drivable_area"]
     tree = shapely.STRtree(road_polys) if road_polys else None
 
@@ -603,6 +617,8 @@ def _area(g, *, id, cls, src, repairs):
 def _lane_lines(line: LineString, r: _Road, right: float) -> list[LineString]:
     """Lane centrelines in driving direction: the way (reversed for oneway=-1), or the centre
     of the right-hand lane in each direction of a two-way road."""
+    from shapely.geometry import LineString
+
     if r.oneway:
         return [LineString(np.asarray(line.coords)[::-1])] if r.oneway < 0 else [line]
     out = []

@@ -22,18 +22,18 @@ drawing (fixed point, the OpenCV half-pixel shift) is :mod:`bevclassic.raster`'s
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-import shapely
-from shapely.geometry import LineString, MultiLineString
-from shapely.ops import substring
 
 from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..raster import (CLASSES, BEVRaster, MapRaster, check_raster_size, draw_polylines, fill_polygons,
                       positive_finite, render_query)
 from .model import AreaFeature, LineFeature, VectorMap
+
+if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
+    from shapely.geometry import LineString, MultiLineString
 
 __all__ = ["rasterize", "map_frame_for", "window_frame", "check_resolution", "render_vector_query", "dashed"]
 
@@ -111,6 +111,9 @@ def dashed(line: LineString, dash_m: tuple[float, float], *, within: Sequence[fl
     """Cut ``line`` into dashes of ``dash_m = (on, off)`` metres starting at its first point; with
     ``within`` (x0, y0, x1, y1) only the dashes of the segments that meet that box (the same dashes,
     the pattern still counted from the first point)."""
+    from shapely.geometry import LineString, MultiLineString
+    from shapely.ops import substring
+
     on, off = dash_m
     length = line.length
     if within is None:
@@ -207,6 +210,8 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
     -------
     MapRaster with layers (len(classes), H, W) bool.
     """
+    import shapely
+
     h, w = frame.shape
     res = frame.resolution
     # uint8 canvas, bool copy and the stacked result per class
