@@ -28,8 +28,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .dataset import Prediction
 from .metrics import SampleScore
+from .predictions import Prediction
 from .report import number_text, pct
 
 __all__ = ["write_plots", "error_cdf", "error_histogram", "robustness", "score_heatmaps",

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from bevclassic import integrity
+from bevclassic.integrity.tables import _load
 from bevclassic.metrics import ece
 
 import _common
@@ -29,7 +30,7 @@ def main() -> int:
     from bevclassic.localizer import Localizer
     from bevclassic.presets import resolve
 
-    model = integrity._load(str(integrity.CALIBRATION_DIR / "fast.json"))
+    model = _load(str(integrity.CALIBRATION_DIR / "fast.json"))
     loc = Localizer(resolve("fast", {"calibration": "none"})[1])
     out = {"model alone": [], "local ties": [], "all ties": []}
     hits = []

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bevclassic.dataset import Dataset, read_predictions
+from bevclassic.dataset import Dataset
 from bevclassic.geometry import angle_diff
+from bevclassic.predictions import read_predictions
 
 import _common
 

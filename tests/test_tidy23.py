@@ -129,3 +129,29 @@ def test_importing_the_vector_package_does_not_load_shapely():
 
     vmap = demo_map()  # and each function finds it when it needs it
     assert vmap.area("drivable_area").area > 0 and vmap.query((290.0, 290.0, 310.0, 310.0))
+
+
+# --- the index command reads a lone map's sidecar through the public checks, not the dataset's private ones --
+@pytest.mark.parametrize("sidecar, key, fragment", [
+    ([0, 0, 100, 100], None, "must be a JSON object"),  # d.get: an AttributeError traceback
+    ({"resolution_m": 0.5, "bounds": [0, 0, 100.2, 100]}, "bounds", "not a whole number of 0.5 m pixels"),  # raw ValueError
+    ({"resolution_m": True, "bounds": [0, 0, 100, 100]}, "resolution_m", "finite number"),
+    ({"resolution_m": 0.5, "bounds": [0, 0, 100]}, "bounds", "4 finite numbers"),
+])
+def test_index_of_a_map_png_names_its_sidecar_and_key(tmp_path, capsys, sidecar, key, fragment):
+    import json
+
+    from bevclassic.cli import main
+    from bevclassic.cli.index import _load_map_png
+    from bevclassic.errors import DatasetError
+    from bevclassic.raster import CLASSES, write_bitmask_png
+
+    png = tmp_path / "town.png"
+    write_bitmask_png(png, np.zeros((len(CLASSES), 200, 200), bool))
+    png.with_suffix(".json").write_text(json.dumps(sidecar))
+    with pytest.raises(DatasetError) as e:
+        _load_map_png(png, CLASSES)
+    assert str(e.value.file) == str(png.with_suffix(".json")) and e.value.key == key and fragment in e.value.reason
+    assert main(["index", str(png), "--out", str(tmp_path / "town.npz")]) == 1
+    err = capsys.readouterr().err
+    assert "town.json" in err and "Traceback" not in err, err

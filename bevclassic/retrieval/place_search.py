@@ -33,7 +33,8 @@ from . import _common as C
 from . import places as P
 
 if TYPE_CHECKING:
-    from .pyramid import PyramidIndex, PyramidRetriever
+    from .pyramid import PyramidRetriever
+    from .pyramid_index import PyramidIndex
 
 __all__ = ["PlaceSearch", "PLACE_STAGES", "place_search_verdict"]
 
