@@ -134,7 +134,7 @@ def test_importing_the_vector_package_does_not_load_shapely():
 # --- the index command reads a lone map's sidecar through the public checks, not the dataset's private ones --
 @pytest.mark.parametrize("sidecar, key, fragment", [
     ([0, 0, 100, 100], None, "must be a JSON object"),  # d.get: an AttributeError traceback
-    ({"resolution_m": 0.5, "bounds": [0, 0, 100.2, 100]}, "bounds", "not a whole number of 0.5 m pixels"),  # raw ValueError
+    ({"resolution_m": 0.5, "bounds": [0, 0, 100.2, 100]}, "bounds", "not a whole number of 0.5 m"),  # ValueError
     ({"resolution_m": True, "bounds": [0, 0, 100, 100]}, "resolution_m", "finite number"),
     ({"resolution_m": 0.5, "bounds": [0, 0, 100]}, "bounds", "4 finite numbers"),
 ])
@@ -155,3 +155,30 @@ def test_index_of_a_map_png_names_its_sidecar_and_key(tmp_path, capsys, sidecar,
     assert main(["index", str(png), "--out", str(tmp_path / "town.npz")]) == 1
     err = capsys.readouterr().err
     assert "town.json" in err and "Traceback" not in err, err
+
+
+# --- probe23: a query whose edge is no whole multiple of the retriever's pixels ----------------------------
+@pytest.mark.parametrize("crop, qres, want", [
+    ((100, 100), 0.5, "query 100 x 100 px at 0.5 m/px is 50 m x 50 m, not a whole number of the retriever's 4 m "
+                      "pixels (an edge of 48 m (96 px) or 52 m (104 px) would be"),
+    ((200, 200), 0.25, "query 200 x 200 px at 0.25 m/px is 50 m x 50 m, not a whole number of the retriever's 4 m "
+                       "pixels (an edge of 48 m (192 px) or 52 m (208 px) would be"),
+    ((200, 100), 0.5, "query 100 x 200 px at 0.5 m/px is 50 m x 100 m, not a whole number of the retriever's 4 m "
+                      "pixels (a width of 48 m (96 px) or 52 m (104 px) would be"),
+])
+def test_a_query_of_no_whole_number_of_retriever_pixels_says_its_size_and_what_would_fit(crop, qres, want):
+    import bevclassic as bc
+    from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
+    from bevclassic.raster import CLASSES, MapRaster, render_query
+
+    rng = np.random.default_rng(1)
+    layers = np.zeros((len(CLASSES), 400, 400), bool)
+    for _ in range(30):  # some structure, so nothing else refuses the query first
+        x, y = rng.integers(0, 380, 2)
+        layers[0, y:y + 20, x:x + 6] = True
+    town = MapRaster(layers, CLASSES, MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
+    q = render_query(town, Pose2D(100.0, 100.0, 0.3), EgoFrame((400, 400), 0.25 if qres == 0.25 else 0.5))
+    h, w = crop
+    with pytest.raises(InputError) as e:  # "query shape (100, 100) does not divide into 4.0 m pixels"
+        bc.localize(q.layers[:, :h, :w].astype(np.float32), town, query_resolution=qres)
+    assert e.value.key == "query" and want in e.value.reason, e.value.reason

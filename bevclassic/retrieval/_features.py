@@ -233,6 +233,24 @@ class QueryPyramid:
     frame: EgoFrame
 
 
+def _undivided_query(query: BEVRaster, r: float, step: int) -> str:
+    """Why a query's edge cannot be averaged into the retriever's ``r`` m pixels, and which edges could: whole
+    multiples of ``step`` query pixels (every resolution's factor)."""
+    h, w = query.shape
+    q = query.resolution
+
+    def would(n: int) -> str:
+        sizes = sorted({k * step for k in (n // step, -(-n // step)) if k > 0})
+        return " or ".join(f"{k * q:g} m ({k} px)" for k in sizes)
+
+    if w == h:
+        fits = [f"an edge of {would(w)}"]
+    else:
+        fits = [f"a {name} of {would(n)}" for name, n in (("width", w), ("height", h)) if n % step]
+    return (f"query {w} x {h} px at {q:g} m/px is {w * q:g} m x {h * q:g} m, not a whole number of the "
+            f"retriever's {r:g} m pixels ({', '.join(fits)} would be; or crop or pad the query)")
+
+
 def query_pyramid(query: BEVRaster, specs: Sequence[ChannelSpec], *, resolutions: Sequence[float],
                   edge_sigma_m: float) -> tuple[QueryPyramid, ...]:
     """Query channels area-averaged to each of ``resolutions`` (multiples of the query's)."""
@@ -240,7 +258,7 @@ def query_pyramid(query: BEVRaster, specs: Sequence[ChannelSpec], *, resolutions
     factors = [block_factor(r, query.resolution, "query resolution") for r in resolutions]
     for r, f in zip(resolutions, factors):
         if h % f or w % f:
-            raise InputError(f"query shape {query.shape} does not divide into {r} m pixels")
+            raise InputError(_undivided_query(query, r, math.lcm(*factors)), key="query")
     valid = query.valid.astype(np.float32)
     feats = channel_stack(query.layers, query.classes, specs, resolution=query.resolution,
                           edge_sigma_m=edge_sigma_m, valid=query.valid) * valid
