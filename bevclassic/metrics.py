@@ -84,6 +84,9 @@ class SampleScore:
     truth: Pose2D | None = None
     #: the prediction's hypotheses (other poses it could not rule out), best first
     hypotheses: tuple = ()
+    #: the sample named a search window (its prior); False: searched over its whole map, where ``offset_m`` is the
+    #: truth's distance from the map's centre, no prior's error
+    windowed: bool = True
 
     @property
     def hypothesis_within_2m(self) -> bool:
@@ -160,7 +163,7 @@ def score_sample(sample: Sample, grid: SearchGrid, pred: Prediction | None) -> S
                        tuple(cell) if cell is not None else None, ok, err, yaw, offset,
                        float(pred.time_s) if pred is not None else 0.0,
                        pred.p_2m if pred is not None else None, pose_err, truth,
-                       tuple(pred.hypotheses) if pred is not None else ())
+                       tuple(pred.hypotheses) if pred is not None else (), sample.window is not None)
 
 
 def _fmt_key(d: float) -> str:
@@ -311,7 +314,8 @@ def score(dataset: Dataset, predictions: Mapping[str, Prediction], *,
     -------
     metrics : dict
         ``{"splits": {split: aggregate}, "n_samples", "n_predicted", "n_unscored"}``
-        (``n_unscored``: samples without a ground-truth pose).
+        (``n_unscored``: samples without a ground-truth pose), and ``n_whole_map`` when some scored samples
+        named no window (searched over their whole map: no prior).
     per_sample : list of SampleScore, in dataset order.
     """
     wanted = set(ids) if ids is not None else None
@@ -331,6 +335,9 @@ def score(dataset: Dataset, predictions: Mapping[str, Prediction], *,
         "thresholds": {"recall_m": list(RECALL_M), "scale": SCALE, "heading_deg": list(HEADING_DEG)},
         "splits": {name: aggregate(_split(per, name)) for name in SPLITS},
     }
+    whole = sum(not s.windowed for s in per)
+    if whole:  # a key of its own, only then: the windowed runs' metrics.json stay as they were
+        metrics["n_whole_map"] = whole
     return metrics, per
 
 

@@ -5,7 +5,8 @@
 * ``error_hist.png``: histogram of position errors in 0-5 m;
 * ``robustness.png``: median position error vs perturbation magnitude (distance of
   the truth from the window centre), the paper's robustness figure; failures count
-  as infinite error, so a bin whose median is a failure is drawn at the top;
+  as infinite error, so a bin whose median is a failure is drawn at the top; samples searched
+  over their whole map (no window, so no prior) are left out, and without a windowed one there is no plot;
 * ``score_heatmaps.png``: the coarse stage's best score per grid cell for a few
   samples, with the true cell (green) and the predicted top-1 cell (red).
 
@@ -107,6 +108,8 @@ def error_histogram(path: Path, scores: Sequence[SampleScore]) -> Path | None:
 
 
 def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> Path | None:
+    # a sample searched over its whole map has no prior: its distance from the map's centre is no prior's error
+    scores = [s for s in scores if s.windowed]
     if not scores:
         return None
     plt = _pyplot()

@@ -167,7 +167,7 @@ def test_integrity_absent_without_p_2m_and_declined_pose_is_judged():
     assert agg["recall_m"]["2"] == 0.5
 
     class _S:  # a minimal sample
-        id, night, rain, pose = "a", False, False, Pose2D(10.0, 10.0, 0.0)
+        id, night, rain, pose, window = "a", False, False, Pose2D(10.0, 10.0, 0.0), (0.0, 0.0, 100.0, 100.0)
 
     from bevclassic.grid import SearchGrid
 

@@ -182,3 +182,34 @@ def test_a_query_of_no_whole_number_of_retriever_pixels_says_its_size_and_what_w
     with pytest.raises(InputError) as e:  # "query shape (100, 100) does not divide into 4.0 m pixels"
         bc.localize(q.layers[:, :h, :w].astype(np.float32), town, query_resolution=qres)
     assert e.value.key == "query" and want in e.value.reason, e.value.reason
+
+
+# --- probe23: a sample searched over its whole map has no prior ---------------------------------------------
+def test_samples_without_a_window_are_left_out_of_the_robustness_plot_and_named_in_the_report(tmp_path):
+    import json
+
+    from test_dataset import _hand_made
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.geometry import Pose2D
+    from bevclassic.metrics import score
+    from bevclassic.plots import robustness
+    from bevclassic.predictions import Prediction
+    from bevclassic.report import render_report
+
+    ds = Dataset(_hand_made(tmp_path / "ds"))  # s0 names a window, s1 none (its whole map)
+    preds = {s.id: Prediction(s.id, (0, 0), Pose2D(s.pose.x + 0.5, s.pose.y, s.pose.yaw)) for s in ds}
+    metrics, per = score(ds, preds)
+    assert [(s.id, s.windowed) for s in per] == [("s0", True), ("s1", False)]
+    assert metrics["n_whole_map"] == 1
+    # s1's "perturbation" was its truth's distance from the map's centre: no prior's error
+    assert robustness(tmp_path / "r.png", [per[1]]) is None and not (tmp_path / "r.png").exists()
+    assert robustness(tmp_path / "r.png", per) is not None
+    config = {"segmenter": {"name": "query"}, "retriever": {"name": "r"}, "aligner": {"name": "a"}, "frames": 1,
+              "top_k": 1}
+    text = render_report(metrics, config=config, label="x", dataset="d")
+    assert "1 of the 2 samples named no window: searched over their whole map, so without a prior" in text
+    windowed, _ = score(ds, preds, ids=["s0"])  # a windowed run's metrics.json keeps its keys
+    assert "n_whole_map" not in windowed and "no window" not in render_report(windowed, config=config, label="x",
+                                                                              dataset="d")
+    json.dumps(metrics)
