@@ -34,9 +34,9 @@ REPORT = [(500, 2000, 20), (501, 3000, 20), (502, 5000, 20)]
 
 def _rows(work: Path, towns) -> list[dict]:
     """Each town searched as a whole with the window-fitted table: p_2m, error, search scale."""
-    import cv2
+    from _common import one_thread
 
-    cv2.setNumThreads(1)
+    one_thread()
     from bevclassic import integrity
     from bevclassic.dataset import Dataset
     from bench_city import whole_map_grid

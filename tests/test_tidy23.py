@@ -213,3 +213,14 @@ def test_samples_without_a_window_are_left_out_of_the_robustness_plot_and_named_
     assert "n_whole_map" not in windowed and "no window" not in render_report(windowed, config=config, label="x",
                                                                               dataset="d")
     json.dumps(metrics)
+
+
+# --- review22a #26: the benchmarks' one thread per process through eval/_common.one_thread ------------------
+def test_the_eval_scripts_set_opencv_to_one_thread_through_the_one_helper():
+    from pathlib import Path
+
+    eval_dir = Path(__file__).resolve().parents[1] / "eval"
+    # bench_speed.py is the lead's (tidy23_notes.md: left); _common.py holds the helper
+    by_hand = sorted(p.name for p in eval_dir.glob("*.py") if "cv2.setNumThreads(" in p.read_text(encoding="utf-8")
+                     and p.name not in ("_common.py", "bench_speed.py"))
+    assert by_hand == []
