@@ -106,9 +106,11 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
                   "the paper's: 10 x 10 cells of 50 m on a 500 m window.", ""]
     whole = metrics.get("n_whole_map")
     if whole:
-        every = "All" if whole == metrics["n_samples"] else f"{whole} of the {metrics['n_samples']}"
-        lines += [f"{every} samples named no window: searched over their whole map, so without a prior (the "
-                  "paper's searches are 500 m windows around one); `robustness.png` leaves them out.", ""]
+        n = metrics["n_samples"]
+        which = "All" if whole == n else f"{whole} of the {n}"
+        plot = "there is no robustness plot" if whole == n else "the robustness plot leaves them out"
+        lines += [f"{which} samples named no window: searched over their whole map, so without a prior (the "
+                  f"paper's searches are 500 m windows around one); {plot}.", ""]
     lines += ["| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
               f"| top-1x1 | {pct(o['top1x1'])} | {PAPER['top1x1']} | {PAPER['top1x1_gt']} |",
               f"| top-3x3 | {pct(o['top3x3'])} | {PAPER['top3x3']} | {PAPER['top3x3_gt']} |", ""]

@@ -209,6 +209,7 @@ def test_samples_without_a_window_are_left_out_of_the_robustness_plot_and_named_
               "top_k": 1}
     text = render_report(metrics, config=config, label="x", dataset="d")
     assert "1 of the 2 samples named no window: searched over their whole map, so without a prior" in text
+    assert "the robustness plot leaves them out" in text
     windowed, _ = score(ds, preds, ids=["s0"])  # a windowed run's metrics.json keeps its keys
     assert "n_whole_map" not in windowed and "no window" not in render_report(windowed, config=config, label="x",
                                                                               dataset="d")
