@@ -225,3 +225,12 @@ def test_the_eval_scripts_set_opencv_to_one_thread_through_the_one_helper():
     by_hand = sorted(p.name for p in eval_dir.glob("*.py") if "cv2.setNumThreads(" in p.read_text(encoding="utf-8")
                      and p.name not in ("_common.py", "bench_speed.py"))
     assert by_hand == []
+
+
+def test_a_synthetic_town_takes_numpy_sizes_and_refuses_a_bool():
+    from bevclassic.synth import make_town
+
+    town = make_town(4, size_m=np.float32(200.0))  # was "must be between 100 and 20000 metres, got 200.0"
+    assert np.array_equal(town.map.layers, make_town(4, size_m=200.0).map.layers)
+    with pytest.raises(ValueError, match="size_m"):
+        make_town(4, size_m=True)

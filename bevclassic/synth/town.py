@@ -58,6 +58,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._checks import is_finite_number
 from ..geometry import MapFrame, Pose2D
 from ..raster import CLASSES, MapRaster, draw_polylines, fill_disc, fill_polygons
 
@@ -715,8 +716,9 @@ def make_town(seed: int, *, size_m: float = 1000.0, resolution: float = 0.5, sty
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if style not in STYLES:
         raise ValueError(f"style must be one of {STYLES}, got {style!r}")
-    if not (isinstance(size_m, (int, float)) and 100.0 <= size_m <= 20000.0):
+    if not (is_finite_number(size_m) and 100.0 <= size_m <= 20000.0):  # numpy's float32 too; True is no size
         raise ValueError(f"size_m must be between 100 and 20000 metres, got {size_m!r}")
+    size_m = float(size_m)  # an int 1000 and a float32 draw the same town as 1000.0
     # one random stream for every step, drawn in this order: a step that draws more or
     # fewer numbers changes every later step of the same seed
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x70E1, STYLES.index(style)]))
