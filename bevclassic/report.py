@@ -312,7 +312,6 @@ _SPLIT_KEYS = {"n": None, "top1x1": None, "top3x3": None, "median_error_m": None
 
 def _check_metrics(m: dict, path: Path) -> None:
     """A metrics.json edited or written by another tool names what it lacks (not a KeyError)."""
-    from ._checks import is_finite_number
     from .errors import InputError
     from .metrics import SPLITS
 
@@ -320,7 +319,8 @@ def _check_metrics(m: dict, path: Path) -> None:
         return InputError("missing, or not what eval writes", file=path, key=key)
 
     def number(value, key: str) -> None:  # a hand-edited "x" was a ValueError traceback in the table
-        if value is not None and not is_finite_number(value):
+        # a type test, no finite one: the median of two sentinel errors of 1.8e308 m overflows to inf
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
             raise InputError(f"must be a number (or null), got {value!r:.40}", file=path, key=key)
 
     splits = m.get("splits")
