@@ -5,6 +5,9 @@ from __future__ import annotations
 import os
 from typing import Any, Callable
 
+from ._checks import is_finite_number
+from .errors import InputError
+
 
 _ALL: list["Limit"] = []
 
@@ -30,15 +33,19 @@ class Limit:
         return self.default if value is None or not value.strip() else self.parse(value, self.env)
 
 
-def number_of_text(value: Any) -> Any:
-    """A limit's text (an environment variable's, ``" 512 "``) as its float; anything else, or text that is no
-    number, as it is, for the limit's parser to refuse by name."""
+def positive_number(value: Any, where: str, what: str) -> float:
+    """A limit's value, a number or its text (an environment variable's, ``" 512 "``), as a positive finite
+    float, else an InputError naming ``where`` and the value as given ("{what} must be a positive number, got
+    '-3'")."""
+    v = value
     if isinstance(value, str):
         try:
-            return float(value)
+            v = float(value)
         except ValueError:
-            return value
-    return value
+            pass
+    if not is_finite_number(v, positive=True):
+        raise InputError(f"{what} must be a positive number, got {value!r}", key=where)
+    return float(v)
 
 
 def overrides() -> dict[str, str]:

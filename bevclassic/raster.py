@@ -25,7 +25,7 @@ import numpy as np
 from ._checks import is_finite_number
 from .errors import InputError
 from .geometry import QUERY_M, EgoFrame, MapFrame, Pose2D, pixel_transform, warp_layers
-from .limits import Limit, number_of_text
+from .limits import Limit, positive_number
 
 __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
@@ -62,15 +62,14 @@ class RasterTooLargeError(InputError):
 def positive_finite(value, *, what: str, key: str | None = None) -> float:
     """``value`` as a positive finite float, else an :class:`InputError` naming ``key``
     ("{what} must be a positive number, got ..."). A bool or a string is no number (``True`` drew a 1 m
-    cell, ``"0.5"`` passed as 0.5): a limit read from the environment converts its text first
-    (:func:`~bevclassic.limits.number_of_text`)."""
+    cell, ``"0.5"`` passed as 0.5); a limit read from the environment is :func:`~bevclassic.limits.positive_number`."""
     if not is_finite_number(value, positive=True):
         raise InputError(f"{what} must be a positive number, got {value!r}", key=key)
     return float(value)
 
 
 def _valid_limit(v, where: str) -> float:
-    return positive_finite(number_of_text(v), what="the raster-size limit (MiB)", key=where)
+    return positive_number(v, where, "the raster-size limit (MiB)")
 
 
 _RASTER_LIMIT = Limit(MAX_RASTER_ENV, DEFAULT_MAX_RASTER_MB, _valid_limit)

@@ -47,10 +47,11 @@ def test_a_limit_from_the_environment_is_still_read_from_its_text(monkeypatch):
     assert max_raster_mb() == 512.0
     monkeypatch.setenv(MAX_MAP_FILE_ENV, "64")
     assert _LIMIT.get() == 64.0
-    monkeypatch.setenv(MAX_RASTER_ENV, "lots")
-    with pytest.raises(InputError) as e:
-        max_raster_mb()
-    assert e.value.key == MAX_RASTER_ENV and "'lots'" in e.value.reason
+    for text in ("lots", "-3"):  # named as the variable holds it
+        monkeypatch.setenv(MAX_RASTER_ENV, text)
+        with pytest.raises(InputError) as e:
+            max_raster_mb()
+        assert e.value.key == MAX_RASTER_ENV and f"got {text!r}" in e.value.reason
 
 
 def test_icp_and_ransac_settings_are_numbers_not_bools():

@@ -20,8 +20,7 @@ import os
 from pathlib import Path
 
 from ..errors import InputError
-from ..limits import Limit, number_of_text
-from ..raster import positive_finite
+from ..limits import Limit, positive_number
 
 __all__ = ["MAX_MAP_FILE_ENV", "DEFAULT_MAX_MAP_FILE_MB", "check_map_file_size"]
 
@@ -34,7 +33,7 @@ DEFAULT_MAX_MAP_FILE_MB = 512.0
 
 
 _LIMIT = Limit(MAX_MAP_FILE_ENV, DEFAULT_MAX_MAP_FILE_MB,
-               lambda v, where: positive_finite(number_of_text(v), what="the map-file size limit (MiB)", key=where))
+               lambda v, where: positive_number(v, where, "the map-file size limit (MiB)"))
 
 
 def check_map_file_size(path: str | Path, *, kept: str = "parsed whole (~10x its size in memory)") -> None:
