@@ -21,18 +21,18 @@ subtracts the half pixel.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ._checks import finite_number, is_finite_number
 from .errors import InputError
 
 __all__ = [
     "Pose2D", "MapFrame", "EgoFrame", "wrap_angle", "angle_diff", "warp_layers",
     "pixel_transform", "CV_FROM_CONTINUOUS", "cv_from_continuous", "grid_steps", "SNAP_EPS", "rotated_stack",
-    "rigid_transform_problem", "intrinsics_problem", "QUERY_M",
+    "rigid_transform_problem", "intrinsics_problem", "QUERY_M", "bounds_within",
 ]
 
 # continuous (corner) pixel coordinates -> OpenCV (centre) pixel coordinates
@@ -110,7 +110,7 @@ class Pose2D:
     def __post_init__(self):
         for name in ("x", "y", "yaw"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
+            if not is_finite_number(v):  # True is no coordinate; an int past float range no error of its own
                 raise ValueError(f"Pose2D.{name} must be a finite number, got {v!r}")
             object.__setattr__(self, name, float(v))
 
@@ -139,11 +139,7 @@ class Pose2D:
         for name in ("x", "y", "yaw"):
             if name not in d:
                 raise InputError("missing required key", file=file, line=line, key=f"{key}.{name}")
-            v = d[name]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise InputError(f"must be a finite number, got {v!r}", file=file, line=line,
-                                 key=f"{key}.{name}")
-            vals.append(float(v))
+            vals.append(finite_number(d[name], file=file, line=line, key=f"{key}.{name}"))
         return cls(*vals)
 
     def to_dict(self) -> dict:
@@ -194,15 +190,14 @@ def four_numbers(v, what: str) -> tuple[float, float, float, float]:
     if not isinstance(v, (str, bytes, Mapping)) and isinstance(v, Iterable):
         items = list(v)
     if (items is None or len(items) != 4
-            or not all(isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x) for x in items)):
+            or not all(is_finite_number(x) for x in items)):
         raise ValueError(f"{what} must be 4 finite numbers (x_min, y_min, x_max, y_max), got {v!r:.80}")
     return tuple(float(x) for x in items)
 
 
 def _check_res(resolution: float) -> float:
-    # numbers.Real: numpy's float32 / int64 too; a string ("0.5") or a bool is no resolution
-    if not (isinstance(resolution, numbers.Real) and not isinstance(resolution, bool) and math.isfinite(resolution)
-            and resolution > 0):
+    # numpy's float32 / int64 too; a string ("0.5") or a bool is no resolution
+    if not is_finite_number(resolution, positive=True):
         raise ValueError(f"resolution must be a positive finite number, got {resolution!r}")
     return float(resolution)
 
@@ -221,6 +216,14 @@ SNAP_EPS = 1e-6
 
 _ROUNDING = {"down": lambda f: math.floor(f + SNAP_EPS), "up": lambda f: math.ceil(f - SNAP_EPS),
              "nearest": round}
+
+
+def bounds_within(inner: Iterable[float], outer: Iterable[float], tol: float = 1e-6) -> bool:
+    """Whether the box ``inner`` (x_min, y_min, x_max, y_max) lies inside ``outer``, up to ``tol`` metres (a
+    window read from a file as 499.99999999 of a 500 m map is inside it). The one inside-the-map test: a frame's
+    (:meth:`MapFrame.contains`) and an index's, which holds its map's bounds but no pixel size."""
+    a, b = tuple(outer), tuple(inner)
+    return b[0] >= a[0] - tol and b[1] >= a[1] - tol and b[2] <= a[2] + tol and b[3] <= a[3] + tol
 
 
 def grid_steps(value: float, origin: float, resolution: float, how: str) -> int:
@@ -355,9 +358,7 @@ class MapFrame(_PixelGrid):
         return self.to_world(np.stack([np.asarray(col) + 0.5, np.asarray(row) + 0.5], -1))
 
     def contains(self, bounds: Iterable[float], tol: float = 1e-6) -> bool:
-        a = self.bounds
-        b = tuple(bounds)
-        return (b[0] >= a[0] - tol and b[1] >= a[1] - tol and b[2] <= a[2] + tol and b[3] <= a[3] + tol)
+        return bounds_within(bounds, self.bounds, tol)
 
     def crop_slices(self, bounds) -> tuple[slice, slice, "MapFrame"]:
         """Row/col slices of the pixels covering ``bounds`` and the frame of that crop.

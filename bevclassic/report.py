@@ -104,6 +104,13 @@ def render_report(metrics: Mapping, *, config: Mapping, label: str, dataset: str
         n = grid["grid_cells"]
         lines += [f"Each window cut into {n} x {n} cells{_edges(grid)} (dataset.json grid_cells); "
                   "the paper's: 10 x 10 cells of 50 m on a 500 m window.", ""]
+    whole = metrics.get("n_whole_map")
+    if whole:
+        n = metrics["n_samples"]
+        which = "All" if whole == n else f"{whole} of the {n}"
+        plot = "there is no robustness plot" if whole == n else "the robustness plot leaves them out"
+        lines += [f"{which} samples named no window: searched over their whole map, so without a prior (the "
+                  f"paper's searches are 500 m windows around one); {plot}.", ""]
     lines += ["| metric | this run | paper | paper (ground-truth BEV) |", "|---|---|---|---|",
               f"| top-1x1 | {pct(o['top1x1'])} | {PAPER['top1x1']} | {PAPER['top1x1_gt']} |",
               f"| top-3x3 | {pct(o['top3x3'])} | {PAPER['top3x3']} | {PAPER['top3x3_gt']} |", ""]
@@ -312,6 +319,7 @@ def _check_metrics(m: dict, path: Path) -> None:
         return InputError("missing, or not what eval writes", file=path, key=key)
 
     def number(value, key: str) -> None:  # a hand-edited "x" was a ValueError traceback in the table
+        # a type test, no finite one: the median of two sentinel errors of 1.8e308 m overflows to inf
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
             raise InputError(f"must be a number (or null), got {value!r:.40}", file=path, key=key)
 

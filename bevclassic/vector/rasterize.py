@@ -22,18 +22,18 @@ drawing (fixed point, the OpenCV half-pixel shift) is :mod:`bevclassic.raster`'s
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-import shapely
-from shapely.geometry import LineString, MultiLineString
-from shapely.ops import substring
 
 from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..raster import (CLASSES, BEVRaster, MapRaster, check_raster_size, draw_polylines, fill_polygons,
                       positive_finite, render_query)
 from .model import AreaFeature, LineFeature, VectorMap
+
+if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
+    from shapely.geometry import LineString, MultiLineString
 
 __all__ = ["rasterize", "map_frame_for", "window_frame", "check_resolution", "render_vector_query", "dashed"]
 
@@ -90,8 +90,6 @@ def window_frame(window: Sequence[float], resolution: float, *, map_bounds: Sequ
         w = four_numbers(window, "window")
     except (TypeError, ValueError) as e:
         raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1: {e}", key=key) from None
-    if not all(math.isfinite(v) for v in w):
-        raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1, got {list(w)}", key=key)
     x0, y0, x1, y1 = w
     if not (x1 > x0 and y1 > y0):
         raise InputError(f"window [{x0:g}, {y0:g}, {x1:g}, {y1:g}] is inverted or empty: "
@@ -113,6 +111,9 @@ def dashed(line: LineString, dash_m: tuple[float, float], *, within: Sequence[fl
     """Cut ``line`` into dashes of ``dash_m = (on, off)`` metres starting at its first point; with
     ``within`` (x0, y0, x1, y1) only the dashes of the segments that meet that box (the same dashes,
     the pattern still counted from the first point)."""
+    from shapely.geometry import LineString, MultiLineString
+    from shapely.ops import substring
+
     on, off = dash_m
     length = line.length
     if within is None:
@@ -209,6 +210,8 @@ def rasterize(vmap: VectorMap, frame: MapFrame, *, classes: Sequence[str] = CLAS
     -------
     MapRaster with layers (len(classes), H, W) bool.
     """
+    import shapely
+
     h, w = frame.shape
     res = frame.resolution
     # uint8 canvas, bool copy and the stacked result per class
