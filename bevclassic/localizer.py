@@ -30,7 +30,7 @@ import numpy as np
 
 from . import integrity, registry
 from .config import check_options, from_mapping, option, to_mapping
-from .dataset import Hypothesis
+from .predictions import Hypothesis
 from .errors import ConfigError
 from .geometry import Pose2D
 from .grid import SearchGrid

@@ -123,7 +123,8 @@ def datasets(kind: str, level: str, seeds, samples: int, data: Path, work: Path,
 
 def run_set(name: str, spec, data: Path, work: Path) -> dict:
     """Evaluate every dataset of a set; pooled sample scores and integrity metrics."""
-    from bevclassic.dataset import Dataset, read_predictions
+    from bevclassic.dataset import Dataset
+    from bevclassic.predictions import read_predictions
     from bevclassic.evaluation import evaluate
     import numpy as np
 
