@@ -587,7 +587,7 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
 
 
 def _ncc_score(query: BEVRaster, window: MapRaster, alignment: Alignment) -> float:
-    if not alignment.ok or alignment.pose is None:
+    if not alignment.ok:  # an ok alignment has a pose (stages.Alignment)
         return -1.0
     from .ncc import placement_ncc
 
