@@ -30,6 +30,7 @@ def test_a_prediction_two_rows_off_the_truth_s_cell_scores_no_top_3x3_hit():
 
     class _S:
         id, night, rain, pose = "a", False, False, Pose2D(125.0, 375.0, 0.0)  # cell (2, 2) of 50 m cells
+        window = (0.0, 0.0, 500.0, 500.0)
 
     grid = SearchGrid((0.0, 0.0, 500.0, 500.0), 10)
     assert grid.cell_of(_S.pose.xy) == (2, 2)

@@ -27,6 +27,7 @@ class _Sample:
 
     def __init__(self, x=10.0, y=10.0, yaw=0.0):
         self.id, self.night, self.rain, self.pose = "a", False, False, Pose2D(x, y, yaw)
+        self.window = (0.0, 0.0, 100.0, 100.0)  # a windowed sample (metrics record whether it had one)
 
 
 GRID = SearchGrid((0.0, 0.0, 100.0, 100.0), 10)
