@@ -279,9 +279,18 @@ def test_a_ctrl_c_landing_as_the_json_result_is_written_adds_no_second_object(mo
 
     from bevclassic.cli import main
 
+    import signal
+
+    # Python's own Ctrl-C handler, whatever an earlier test in this worker process left installed (under xdist
+    # the test met another handler, which does not raise: main returned 0)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     out = _InterruptedAsWritten()
     monkeypatch.setattr(sys, "stdout", out)
-    assert main(argv) == 130  # the exit still says it was interrupted
+    try:
+        code = main(argv)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert code == 130  # the exit still says it was interrupted
     assert out.sent and isinstance(json.loads(out.text), dict)  # one object, whole
 
 
