@@ -321,13 +321,12 @@ def p2m_tables(config: Mapping) -> dict[str, str]:
     refit mixes two calibrations in one ECE, so :func:`evaluate` records them beside the versions."""
     import hashlib
 
-    from .integrity import families, table_paths
+    from .integrity import table_paths, table_segmenters
     from .localizer import LocalizerConfig
 
     cfg = LocalizerConfig.from_mapping(config)
     # segmenter auto takes a sensor BEV's p_2m from the lidar family's table: both may serve a run
-    seg = {"fast": "query", "lidar": "lidar"}
-    paths = list(dict.fromkeys(p for fam in families(cfg) for p in table_paths(cfg, seg[fam]) if p is not None))
+    paths = list(dict.fromkeys(p for seg in table_segmenters(cfg) for p in table_paths(cfg, seg) if p is not None))
     return {f"{P2M_TABLE}{p.name}": hashlib.sha1(p.read_bytes()).hexdigest()[:12] for p in paths if p.is_file()}
 
 

@@ -315,7 +315,7 @@ class Localizer:
         self.retriever = registry.create("retriever", c.retriever.name, c.retriever.options)
         self.aligner = registry.create("aligner", c.aligner.name, c.aligner.options)
         # a missing or malformed p_2m table fails here, before any work: auto's sensor BEVs read the lidar table
-        for segmenter in ((None, "lidar") if c.segmenter.name == "auto" else (None,)):
+        for segmenter in integrity.table_segmenters(c):
             integrity.load_model(c, segmenter)
         self._cache = WindowCache()
         # the map localize_map last indexed and its key in self._cache.maps (whose index it is, until replaced)

@@ -32,9 +32,9 @@ fitted table is JSON under ``bevclassic/calibration/`` (``<family>.json``, writt
 ``eval/fit_p2m.py``, which records the command, commit and seeds), loaded lazily:
 family ``fast`` for query rasters, ``lidar`` for BEVs of the lidar and fusion segmenters
 (also those ``auto`` builds from a sample's sensors). ``LocalizerConfig.calibration`` picks
-``auto`` (by family), ``none`` (p_2m None, no hypotheses) or the path of a table. The feature-matching aligners (ORB, SIFT, AKAZE)
-lack the fine-stage features (``ecc`` carries its correlation seed's); they get the
-family's table with those features at their neutral value (:data:`MISSING`), which the
+``auto`` (by family), ``none`` (p_2m None, no hypotheses) or the path of a table. The
+feature-matching aligners (ORB, SIFT, AKAZE) lack the fine-stage features (``ecc`` carries
+its correlation seed's); they get the family's table with those features at their neutral value (:data:`MISSING`), which the
 table was not fitted on: their p_2m is uncalibrated, and an eval run says so
 (:func:`uncalibrated_reason`).
 
@@ -62,10 +62,12 @@ from .features import (COARSE_RIVALS, FEATURES, HYPOTHESIS_GAP, LOCAL_RADIUS_M, 
 from .model import (MONOTONE, SLIDE_CAP_M, P2MModel, fit_model, isotonic_fit, logistic_fit, slide_cap,  # noqa: F401
                     slide_caps)
 from .tables import (CALIBRATION_DIR, WINDOW_KM2, AreaCorrection, _load, _load_area, estimates_p_2m,  # noqa: F401
-                     families, family_of, load_area_correction, load_model, search_scale, table_paths, uncalibrated_reason)
+                     family_of, load_area_correction, load_model, search_scale, table_paths, table_segmenters,
+                     uncalibrated_reason)
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
-           "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "families", "load_model", "fit_model",
+           "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "table_segmenters", "load_model",
+           "fit_model",
            "logistic_fit", "isotonic_fit", "best_pose", "slide_cap", "slide_caps", "CALIBRATION_DIR",
            "AreaCorrection", "load_area_correction", "search_scale", "WINDOW_KM2"]
 

@@ -13,8 +13,8 @@ from ..config import load_config_json
 from ..errors import ConfigError
 from .model import P2MModel
 
-__all__ = ["CALIBRATION_DIR", "WINDOW_KM2", "family_of", "families", "uncalibrated_reason", "estimates_p_2m", "table_paths",
-           "load_model", "search_scale", "AreaCorrection", "load_area_correction"]
+__all__ = ["CALIBRATION_DIR", "WINDOW_KM2", "family_of", "table_segmenters", "uncalibrated_reason", "estimates_p_2m",
+           "table_paths", "load_model", "search_scale", "AreaCorrection", "load_area_correction"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parents[1] / "calibration"
 
@@ -29,10 +29,11 @@ def family_of(config, segmenter: str | None = None) -> str:
     return "lidar" if (segmenter or config.segmenter.name) in ("lidar", "fusion") else "fast"
 
 
-def families(config) -> tuple[str, ...]:
-    """The families whose tables a configuration may use: both for ``auto``, which builds a sample's BEV
-    from its query raster or from its sensors, else the one of :func:`family_of`."""
-    return ("fast", "lidar") if config.segmenter.name == "auto" else (family_of(config),)
+def table_segmenters(config) -> tuple[str | None, ...]:
+    """The ``segmenter`` arguments (:func:`table_paths`, :func:`load_model`) of every table a configuration may
+    read: its own segmenter's (None), and for ``auto``, which builds a sample's BEV from its query raster or
+    from its sensors, also the lidar family's."""
+    return (None, "lidar") if config.segmenter.name == "auto" else (None,)
 
 
 def uncalibrated_reason(config) -> str | None:
