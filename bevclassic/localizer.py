@@ -327,13 +327,6 @@ class Localizer:
         """The retriever's per-window index (build once, reuse for every sample in it)."""
         return self.retriever.prepare(window, grid)
 
-    def _made_by(self, inputs: SensorInput) -> str:
-        """The segmenter that makes the BEV of a sample with these inputs (what ``auto`` chooses for it)."""
-        from .segmentation.auto import choose
-
-        name = self.config.segmenter.name
-        return (choose(inputs.query is not None, inputs.sensors) or name) if name == "auto" else name
-
     def _bev_from_sensors(self, query: bool, sensors) -> bool:
         """Whether the segmenter builds a sample's BEV (with or without a query raster) from its sensors."""
         from .segmentation.auto import builds_from_sensors
@@ -373,16 +366,19 @@ class Localizer:
         history : sequence of (BEVRaster, Pose2D)
             Earlier BEV frames with their pose relative to now, oldest first.
         """
+        from .segmentation import auto
+
         watch = Stopwatch("segment", "fuse", "prepare", "retrieve", "align")
-        # the segmenter that makes this sample's BEV (auto chooses per sample): its family's p_2m table
-        made_by = self._made_by(inputs)
+        # the segmenter that makes this sample's BEV (auto chooses per sample): whether it fuses history
+        # query rasters, and its family's p_2m table
+        made_by = auto.made_by(self.config.segmenter.name, inputs.query is not None, inputs.sensors)
         with watch("segment"):
             query = self.segmenter.segment(inputs)
         with watch("fuse"):
             # history frames carry query rasters, the kind of the sample's own `query`; into a BEV built from
             # sensors instead they would mix another source (synth and the AV2 builder write map-made ones,
             # which would make a sensor BEV look far better than its sensors are: probe20_notes.md)
-            if self._bev_from_sensors(inputs.query is not None, inputs.sensors):
+            if made_by in auto.SENSOR_SEGMENTERS:
                 # such a BEV fuses no history query rasters; a lidar one accumulated its own earlier sweeps
                 fused = query
                 frames_used = self.segmenter.frames_fused(inputs) if isinstance(self.segmenter, CountsFrames) else 1

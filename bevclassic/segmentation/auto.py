@@ -24,7 +24,7 @@ from ..raster import BEVRaster
 from ..registry import register
 from ..stages import CountsFrames, SensorInput
 
-__all__ = ["AutoSegmenter", "NEEDS", "SENSOR_SEGMENTERS", "choose", "plan", "builds_from_sensors"]
+__all__ = ["AutoSegmenter", "NEEDS", "SENSOR_SEGMENTERS", "choose", "plan", "builds_from_sensors", "made_by"]
 
 
 def _content(query: bool, sensors: Mapping | None) -> tuple[bool, bool, bool]:
@@ -49,7 +49,13 @@ SENSOR_SEGMENTERS = ("fusion", "lidar", "camera")
 def builds_from_sensors(name: str, query: bool, sensors: Mapping | None) -> bool:
     """Whether segmenter ``name`` builds a sample's BEV (with or without a query raster and these
     ``sensors``) from the sensors."""
-    return (choose(query, sensors) if name == "auto" else name) in SENSOR_SEGMENTERS
+    return made_by(name, query, sensors) in SENSOR_SEGMENTERS
+
+
+def made_by(name: str, query: bool, sensors: Mapping | None) -> str:
+    """The segmenter that builds the BEV of a sample (with or without a query raster and these ``sensors``)
+    under segmenter ``name``: ``auto``'s choice for it (``auto`` itself when it has none), else ``name``."""
+    return (choose(query, sensors) or name) if name == "auto" else name
 
 
 def choose(query: bool, sensors: Mapping | None) -> str | None:
