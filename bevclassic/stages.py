@@ -27,6 +27,11 @@ class InvalidResultError(ValueError):
     reason ...); the localizer names the stage that made it."""
 
 
+def _says_why(reason) -> bool:
+    """Whether a failed result's ``reason`` says something (a non-blank string)."""
+    return isinstance(reason, str) and bool(reason.strip())
+
+
 @dataclass(frozen=True)
 class Candidate:
     """One coarse hypothesis: a grid cell, optionally a full pose, and its score."""
@@ -69,7 +74,7 @@ class Retrieval:
         # a failed estimate is a value with a reason; an ok one has what it claims, so a consumer tests ok alone
         if self.ok and not self.candidates:
             raise InvalidResultError("Retrieval(ok=True) needs at least one candidate; use Retrieval.failed(reason, shape)")
-        if not self.ok and not (isinstance(self.reason, str) and self.reason.strip()):
+        if not self.ok and not _says_why(self.reason):
             raise InvalidResultError("Retrieval(ok=False) needs a reason saying why")
 
     @property
@@ -116,7 +121,7 @@ class Alignment:
     def __post_init__(self):
         if self.ok and self.pose is None:
             raise InvalidResultError("Alignment(ok=True) needs a pose; use Alignment.failed(reason)")
-        if not self.ok and not (isinstance(self.reason, str) and self.reason.strip()):
+        if not self.ok and not _says_why(self.reason):
             raise InvalidResultError("Alignment(ok=False) needs a reason saying why")
 
     @classmethod
