@@ -212,6 +212,10 @@ def _parabola(l: float, c: float, r: float) -> float:
     return 0.0 if den >= 0 else float(np.clip(0.5 * (l - r) / den, -0.5, 0.5))
 
 
+#: the folder of each pipeline's predictions under --predictions
+SLUG = {"reference": "reference", "fast's coarse + reference fine": "fast_coarse_reference_fine", "fast": "fast"}
+
+
 def _run_reference(ds, samples) -> tuple[dict, list[float]]:
     from bevclassic.predictions import Prediction
 
@@ -281,7 +285,7 @@ def main(argv=None) -> int:
     L.time = types.SimpleNamespace(perf_counter=time.process_time)  # fast's stage clock: CPU seconds, as here
     _, cfg = resolve("fast")
     loc = Localizer(cfg)
-    rows, ratios_all = [], []
+    rows, ratios_all, paired = [], [], []
     for d in args.datasets:
         ds = Dataset(d)
         samples = list(ds)[: args.limit]
@@ -301,20 +305,24 @@ def main(argv=None) -> int:
         ratios = [f / r for f, r in zip(cfast, cref) if r > 0]
         ratios_all += ratios
         ids = [s.id for s in samples]
+        scored = {}
         for name, preds, cpu in (("reference", ref, cref), ("fast's coarse + reference fine", hyb, chyb),
                                  ("fast", fast, cfast)):
-            m, _ = metrics.score(ds, preds, ids=ids)
+            m, per = metrics.score(ds, preds, ids=ids)
+            scored[name] = {p.id: p.error_m <= 1.0 for p in per}
             a = m["splits"]["overall"]
             rows.append((d.name, name, len(samples), 1000 * float(np.median(cpu)), 1000 * float(np.mean(cpu)),
                          a["top1x1"], a["top3x3"], a["recall_m"]["1"], a["recall_m"]["2"],
                          float(np.median(ratios)) if name == "fast" else None))
             if args.predictions:
-                out = args.predictions / d.name / name.split("'")[0].replace(" ", "_") / "predictions.jsonl"
+                out = args.predictions / d.name / SLUG[name] / "predictions.jsonl"
                 if out.exists():
                     out.unlink()
                 with PredictionWriter(out) as w:
                     for sid in ids:
                         w.write(preds[sid])
+        f, h = scored["fast"], scored["fast's coarse + reference fine"]
+        paired.append((d.name, sum(f[i] and not h[i] for i in ids), sum(h[i] and not f[i] for i in ids)))
     from _common import Column, pct
 
     cols = ["dataset", "pipeline", "samples", Column("CPU ms (median)", fmt=".0f"), Column("CPU ms (mean)", fmt=".0f"),
@@ -323,6 +331,10 @@ def main(argv=None) -> int:
     table = _common.markdown_table(cols, rows)
     lines = _common.header("fast beside a simple reference pipeline", __file__, argv) + [
         "", *table, "",
+        "Query by query, within 1 m: fast's fine stage against the reference's local refinement from the same "
+        "coarse pose (fast's), won / lost:", "",
+        *_common.markdown_table(["dataset", "within 1 m by fast only", "within 1 m by the local refinement only"],
+                                paired), "",
         f"All samples: fast / reference CPU per query, median of the per-query ratios "
         f"{float(np.median(ratios_all)):.2f} ({len(ratios_all)} queries).", ""]
     text = "\n".join(lines)
