@@ -20,6 +20,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .._checks import is_finite_number
 from ..errors import ConfigError, InputError
 from ..geometry import EgoFrame, MapFrame, grid_steps, rotated_stack
 from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster, downsample
@@ -47,11 +48,16 @@ def parse_channels(weights: Mapping[str, float], *, where: str = "channels") -> 
     Channels with weight 0 are dropped. Unknown class names or negative weights raise
     :class:`~bevclassic.errors.ConfigError`.
     """
+    if not isinstance(weights, Mapping):
+        raise ConfigError(f"{where}: must map channel names to weights, got {weights!r}")
     specs = []
     for name, weight in weights.items():
-        w = float(weight)
-        if not math.isfinite(w) or w < 0:
+        if not isinstance(name, str):
+            raise ConfigError(f"{where}: a channel name is a string of class names, got {name!r}")
+        # a string ("0.5") or a bool (True) is no weight, whatever float() makes of it
+        if not is_finite_number(weight) or weight < 0:
             raise ConfigError(f"{where}.{name}: weight must be a finite number >= 0, got {weight!r}")
+        w = float(weight)
         body = name[5:] if name.startswith("edge:") else name
         classes = tuple(c.strip() for c in body.split("+"))
         for c in classes:
