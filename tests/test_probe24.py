@@ -40,3 +40,31 @@ def test_a_retriever_config_built_in_python_with_a_text_weight_is_refused():
 
     with pytest.raises(ConfigError, match=r"retriever\[pyramid\].channels.drivable_area: weight must be a finite"):
         PyramidRetriever(PyramidRetriever.Config(channels={"drivable_area": "1.0", "divider": 1.0}))
+
+
+# --- one parser of a map's georeference sidecar: the index command reads it as the dataset reader does ------
+@pytest.mark.parametrize("sidecar, key, words", [
+    ({"bounds": [0, 0, 100, 100]}, "resolution_m", "missing required key"),  # was "must be a finite number, got None"
+    ({"resolution_m": 0.5}, "bounds", "missing required key"),  # was "bounds must be 4 finite numbers ..., got None"
+    ({"resolution_m": 0.5, "bounds": [0, 0, "100", 100]}, "bounds[2]", "must be a finite number, got '100'"),
+    ({"resolution_m": 0.5, "bounds": [100, 0, 0, 100]}, "bounds", "needs x_max > x_min"),
+])
+def test_index_and_the_dataset_reader_say_the_same_of_a_bad_sidecar(tmp_path, capsys, sidecar, key, words):
+    from bevclassic.dataset import Dataset, DatasetWriter
+    from bevclassic.raster import CLASSES, MapRaster, write_bitmask_png
+    from bevclassic.geometry import MapFrame
+
+    png = tmp_path / "town.png"
+    write_bitmask_png(png, np.zeros((len(CLASSES), 200, 200), bool))
+    png.with_suffix(".json").write_text(json.dumps(sidecar))
+    assert cli_main(["index", str(png), "--out", str(tmp_path / "town.npz")]) == 1
+    err = capsys.readouterr().err
+    assert f"town.json, key '{key}': {words}" in err, err
+    # the dataset reader's words for the same sidecar
+    frame = MapFrame((0.0, 0.0, 100.0, 100.0), 0.5)
+    with DatasetWriter(tmp_path / "ds", classes=CLASSES) as w:
+        w.add_map("town", MapRaster(np.zeros((len(CLASSES), 200, 200), bool), CLASSES, frame))
+    (tmp_path / "ds" / "maps" / "town.json").write_text(json.dumps(sidecar))
+    with pytest.raises(DatasetError) as e:
+        Dataset(tmp_path / "ds").map_frame("maps/town.png")
+    assert e.value.key == key and words in str(e.value)

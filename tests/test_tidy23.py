@@ -132,12 +132,12 @@ def test_importing_the_vector_package_does_not_load_shapely():
     assert vmap.area("drivable_area").area > 0 and vmap.query((290.0, 290.0, 310.0, 310.0))
 
 
-# --- the index command reads a lone map's sidecar through the public checks, not the dataset's private ones --
+# --- the index command reads a lone map's sidecar with the dataset reader's parser (read_georeference) --
 @pytest.mark.parametrize("sidecar, key, fragment", [
     ([0, 0, 100, 100], None, "must be a JSON object"),  # d.get: an AttributeError traceback
     ({"resolution_m": 0.5, "bounds": [0, 0, 100.2, 100]}, "bounds", "not a whole number of 0.5 m"),  # ValueError
     ({"resolution_m": True, "bounds": [0, 0, 100, 100]}, "resolution_m", "finite number"),
-    ({"resolution_m": 0.5, "bounds": [0, 0, 100]}, "bounds", "4 finite numbers"),
+    ({"resolution_m": 0.5, "bounds": [0, 0, 100]}, "bounds", "must be [x_min, y_min, x_max, y_max]"),
 ])
 def test_index_of_a_map_png_names_its_sidecar_and_key(tmp_path, capsys, sidecar, key, fragment):
     import json

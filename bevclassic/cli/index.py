@@ -163,23 +163,11 @@ def _prune(args) -> int:
 
 
 def _load_map_png(png: Path, classes):
-    from collections.abc import Mapping
-
-    from .._checks import finite_number
-    from .._io import load_json
+    from ..dataset import read_georeference
     from ..errors import DatasetError
-    from ..geometry import MapFrame, four_numbers
     from ..raster import MapRaster, read_bitmask_png
 
-    side = png.with_suffix(".json")
-    d = load_json(side, what="georeference sidecar", error=DatasetError)
-    if not isinstance(d, Mapping):  # a list was an AttributeError traceback
-        raise DatasetError("must be a JSON object", file=side)
-    res = finite_number(d.get("resolution_m"), positive=True, file=side, key="resolution_m", error=DatasetError)
-    try:
-        frame = MapFrame(four_numbers(d.get("bounds"), "bounds"), res)
-    except ValueError as e:  # not 4 numbers, or x_max <= x_min: named as the dataset reader names them
-        raise DatasetError(str(e), file=side, key="bounds") from None
+    frame = read_georeference(png.with_suffix(".json"))  # the dataset reader's parser, its messages
     layers = read_bitmask_png(png, len(classes))
     if layers.shape[1:] != frame.shape:
         raise DatasetError(f"raster is {layers.shape[2]} x {layers.shape[1]} px but its sidecar needs "

@@ -22,7 +22,7 @@ from __future__ import annotations
 from .._io import MAX_LINE_BYTES, WRITE_LOCK, load_json, read_jsonl  # noqa: F401
 from ..predictions import DIGEST_KEY, Hypothesis, Prediction, PredictionWriter, read_predictions
 from .model import (FORMAT_NAME, FORMAT_VERSION, PARTIAL_SAMPLES, DatasetHeader, HistoryFrame, Sample,  # noqa: F401
-                    _bounds, _num, check_camera_records, sample_paths)
+                    _bounds, _num, check_camera_records, read_georeference, sample_paths)
 from .reader import PREFLIGHT_MAP_PX, Dataset, UnknownSampleError, png_header, unread_classes_problem  # noqa: F401
 from .validate import SWEEP_REACH_M, validate_dataset  # noqa: F401
 from .writer import DatasetWriter, inner_file_name  # noqa: F401
@@ -31,5 +31,5 @@ __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "Dataset",
     "DatasetWriter", "Prediction", "Hypothesis", "read_predictions", "PredictionWriter", "validate_dataset",
     "read_jsonl", "UnknownSampleError", "png_header", "sample_paths", "DIGEST_KEY", "check_camera_records",
-    "unread_classes_problem", "inner_file_name",
+    "unread_classes_problem", "inner_file_name", "read_georeference",
 ]

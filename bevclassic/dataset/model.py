@@ -8,13 +8,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from .._checks import finite_number
+from .._io import load_json
 from ..errors import DatasetError, InputError
-from ..geometry import Pose2D
+from ..geometry import MapFrame, Pose2D
 from ..lidar.io import LIDAR_FORMATS  # one list, owned by the readers
 from ..raster import CLASSES
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "DatasetHeader", "HistoryFrame", "Sample", "check_camera_records",
-           "sample_paths", "PARTIAL_SAMPLES"]
+           "sample_paths", "PARTIAL_SAMPLES", "read_georeference"]
 
 FORMAT_NAME = "bevclassic-dataset"
 FORMAT_VERSION = 1
@@ -33,6 +34,23 @@ def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:
         raise DatasetError(f"needs x_max > x_min and y_max > y_min, got {list(b)}", file=file,
                            line=line, key=key)
     return b
+
+
+def read_georeference(sidecar):
+    """The :class:`~bevclassic.geometry.MapFrame` a base map's sidecar JSON gives (``resolution_m``, ``bounds``),
+    every problem a :class:`~bevclassic.errors.DatasetError` naming the sidecar and the key."""
+    d = load_json(sidecar, what="georeference sidecar", error=DatasetError)
+    if not isinstance(d, Mapping):  # a list was an AttributeError traceback
+        raise DatasetError("must be a JSON object", file=sidecar)
+    for k in ("resolution_m", "bounds"):
+        if k not in d:
+            raise DatasetError("missing required key", file=sidecar, key=k)
+    res = _num(d["resolution_m"], file=sidecar, line=None, key="resolution_m", positive=True)
+    b = _bounds(d["bounds"], file=sidecar, line=None, key="bounds")
+    try:
+        return MapFrame(b, res)
+    except ValueError as e:  # bounds no whole number of pixels
+        raise DatasetError(str(e), file=sidecar, key="bounds") from None
 
 
 def _matrix(v, n, *, file, line, key) -> np.ndarray:

@@ -15,8 +15,8 @@ from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
 from ..raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
                       read_bitmask_png)
-from .model import (_DEFAULT_HEADER, FORMAT_NAME, FORMAT_VERSION, PARTIAL_SAMPLES, DatasetHeader, Sample, _bounds,
-                    _num, sample_paths)
+from .model import (_DEFAULT_HEADER, FORMAT_NAME, FORMAT_VERSION, PARTIAL_SAMPLES, DatasetHeader, Sample,
+                    read_georeference, sample_paths)
 
 __all__ = ["Dataset", "UnknownSampleError", "png_header", "unread_classes_problem", "PREFLIGHT_MAP_PX"]
 
@@ -219,18 +219,7 @@ class Dataset:
             raise DatasetError(f"{not_a_file(png, 'map raster')}: {png}", **src)
         if not sidecar.is_file():
             raise DatasetError(f"{not_a_file(sidecar, 'georeference sidecar')}: {sidecar}", **src)
-        d = load_json(sidecar, what="georeference sidecar", error=DatasetError)
-        if not isinstance(d, Mapping):
-            raise DatasetError("must be a JSON object", file=sidecar)
-        for k in ("resolution_m", "bounds"):
-            if k not in d:
-                raise DatasetError("missing required key", file=sidecar, key=k)
-        res = _num(d["resolution_m"], file=sidecar, line=None, key="resolution_m", positive=True)
-        b = _bounds(d["bounds"], file=sidecar, line=None, key="bounds")
-        try:
-            frame = MapFrame(b, res)
-        except ValueError as e:
-            raise DatasetError(str(e), file=sidecar, key="bounds") from None
+        frame = read_georeference(sidecar)
         self._frames[map_rel] = frame
         return frame
 
