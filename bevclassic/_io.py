@@ -201,12 +201,13 @@ def _probe_writable(folder: Path, *, option: str, target: Path) -> None:
     os.unlink(tmp)
 
 
-def byte_windows(path: str | Path, *, chunk: int = 1 << 22, overlap: int = 4096):
+def byte_windows(path: str | Path, *, chunk: int = 1 << 22, overlap: int = 4096, opener=open):
     """The bytes of the file ``path`` as successive windows of about ``chunk`` bytes, each starting
     with the last ``overlap`` bytes of the one before: a pattern up to ``overlap`` bytes long that a
-    window's edge cuts is found whole in the next, while memory stays bounded by the window."""
+    window's edge cuts is found whole in the next, while memory stays bounded by the window. ``opener``
+    (``gzip.open``, ``bz2.open``) gives the bytes of a compressed file as it streams them."""
     tail = b""
-    with open(path, "rb") as f:
+    with opener(path, "rb") as f:
         while True:
             block = f.read(chunk)
             if not block:

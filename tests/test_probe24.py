@@ -68,3 +68,55 @@ def test_index_and_the_dataset_reader_say_the_same_of_a_bad_sidecar(tmp_path, ca
     with pytest.raises(DatasetError) as e:
         Dataset(tmp_path / "ds").map_frame("maps/town.png")
     assert e.value.key == key and words in str(e.value)
+
+
+# --- a compressed .osm is scanned as a plain one: coordinates with an exponent, the editor's deletions ------
+def _josm(lat3: str = "60.1710", mark: str = "visible='true'") -> bytes:
+    return ("<?xml version='1.0' encoding='UTF-8'?>\n<osm version='0.6' generator='JOSM'>\n"
+            "  <node id='1' lat='60.1700' lon='24.9400' />\n  <node id='2' lat='60.1700' lon='24.9420' />\n"
+            f"  <node id='3' lat='{lat3}' lon='24.9400' />\n  <node id='4' lat='60.1710' lon='24.9420' />\n"
+            "  <way id='10'><nd ref='1' /><nd ref='2' /><tag k='highway' v='residential' /></way>\n"
+            f"  <way id='11' {mark}><nd ref='3' /><nd ref='4' /><tag k='highway' v='residential' /></way>\n"
+            "</osm>\n").encode()
+
+
+@pytest.mark.parametrize("suffix, pack", [(".osm", bytes), (".osm.gz", gzip.compress), (".OSM.BZ2", bz2.compress)])
+def test_compressed_osm_with_an_overflowing_coordinate_is_refused_naming_its_line(tmp_path, suffix, pack):
+    pytest.importorskip("osmium")
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / f"town{suffix}"
+    p.write_bytes(pack(_josm(lat3="1e999")))
+    # libosmium reads 1e999 as 0.0: the way ran to the equator, a 6700 km map, without a word
+    with pytest.raises(InputError) as e:
+        read_vector_map(p)
+    assert e.value.line == 5 and e.value.key == "node 3.lat" and "out of range, got '1e999'" in str(e.value)
+    p.write_bytes(pack(_josm(lat3="abc")))  # libosmium's own refusal, located in the decompressed text
+    with pytest.raises(InputError) as e:
+        read_vector_map(p)
+    assert e.value.line == 5 and e.value.key == "node 3.lat" and "wrong format for coordinate" in str(e.value)
+
+
+@pytest.mark.parametrize("suffix, pack", [(".osm.gz", gzip.compress), (".osm.bz2", bz2.compress)])
+def test_compressed_osm_skips_what_the_editor_deleted(tmp_path, suffix, pack):
+    pytest.importorskip("osmium")
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / f"town{suffix}"  # JOSM saves .osm.gz and .osm.bz2 with its unsent deletions as plain .osm
+    p.write_bytes(pack(_josm(mark="action='delete' visible='true'")))
+    vm = read_vector_map(p)
+    assert [f.id for f in vm.features] == ["way 10"]  # way 11 was drawn as a road
+    assert any("1 elements deleted in the editor" in n for n in vm.notes)
+
+
+def test_a_gz_that_is_not_gzip_is_left_to_libosmium(tmp_path):
+    pytest.importorskip("osmium")
+    from bevclassic.vector import read_vector_map
+
+    cut = tmp_path / "cut.osm.gz"
+    cut.write_bytes(gzip.compress(_josm())[:120])  # cut short: libosmium's gzip error, not Python's EOFError
+    with pytest.raises(InputError, match="cannot read OSM data"):
+        read_vector_map(cut)
+    plain = tmp_path / "plain.osm.gz"  # zlib reads uncompressed data behind a .gz name, Python's gzip does not
+    plain.write_bytes(_josm())
+    assert [f.id for f in read_vector_map(plain).features] == ["way 10", "way 11"]

@@ -66,7 +66,8 @@ Projection: :mod:`bevclassic.geodesy` (UTM of the map centre minus a whole-km of
 frame ``osm:utm35N-(385000,6671000)``.
 
 Deleted elements: what an editor deleted (``visible='false'``, and JOSM's ``action='delete'``
-of a deletion not yet uploaded, which a plain ``.osm`` still holds whole) is skipped and counted.
+of a deletion not yet uploaded, which an ``.osm`` XML, plain or compressed, still holds whole) is skipped and
+counted.
 
 Memory: pyosmium streams the file; node locations live in its C++ location index
 (``node_index``, default ``flex_mem``: sparse for extracts, dense for planet-size
@@ -129,24 +130,63 @@ _EXPONENT_COORD = re.compile(rb"\b(lat|lon)\s*=\s*[\"']([-+.\d]*[eE][-+]?\d*)[\"
 
 
 def _editor_deleted(path: Path) -> dict[str, set[int]]:
-    """Ids of the elements an editor marked deleted in a plain ``.osm`` XML (JOSM saves a deletion not
-    yet uploaded as ``action='delete'``, the element still in the file with its nodes and tags; libosmium
-    does not read that attribute). Streams the file; compressed and ``.pbf`` files hold no such marks.
-    The same pass refuses a coordinate written with an exponent that is out of range (:data:`_EXPONENT_COORD`),
-    naming its line (a ``.pbf`` stores whole numbers; compressed XML is not scanned: a second decompression)."""
+    """Ids of the elements an editor marked deleted in an ``.osm`` XML, plain or compressed (JOSM saves a
+    deletion not yet uploaded as ``action='delete'``, the element still in the file with its nodes and tags;
+    libosmium does not read that attribute). Streams the file; a ``.pbf`` holds no such marks. The same pass
+    refuses a coordinate written with an exponent that is out of range (:data:`_EXPONENT_COORD`), naming its
+    line (a ``.pbf`` stores whole numbers)."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
-    if not path.name.lower().endswith(".osm"):
+    opener = _xml_opener(path)
+    if opener is None:
         return out
-    # a tag cut by a window's edge is found whole in the next (the windows overlap by 4 KiB); one
-    # found twice is one id
-    for text in byte_windows(path, overlap=4096):
-        for m in (_DELETE_TAG.finditer(text) if b"delete" in text else ()):  # the test alone: ~10x faster
-            i = _ID_ATTR.search(m.group(0))
-            if i:
-                out[m.group(1).decode()].add(int(i.group(1)))
-        for m in (_EXPONENT_COORD.finditer(text) if _digit_then_e(text) else ()):
-            _check_exponent(path, m.group(1).decode(), m.group(2).decode())
+    try:
+        # a tag cut by a window's edge is found whole in the next (the windows overlap by 4 KiB); one
+        # found twice is one id
+        for text in byte_windows(path, overlap=4096, opener=opener):
+            for m in (_DELETE_TAG.finditer(text) if b"delete" in text else ()):  # the test alone: ~10x faster
+                i = _ID_ATTR.search(m.group(0))
+                if i:
+                    out[m.group(1).decode()].add(int(i.group(1)))
+            for m in (_EXPONENT_COORD.finditer(text) if _digit_then_e(text) else ()):
+                _check_exponent(path, m.group(1).decode(), m.group(2).decode())
+    except (OSError, EOFError, ValueError) as e:
+        if opener is open or isinstance(e, InputError):
+            raise
+        # a compressed file cut short or not compressed at all: libosmium's own message names it (zlib
+        # even reads plain XML behind a .gz name, which Python's gzip refuses)
     return out
+
+
+def _xml_opener(path: Path):
+    """How to open ``path`` as the bytes of its OSM XML: ``open``, ``gzip.open`` or ``bz2.open`` by its
+    ending, whatever its case; None for a ``.pbf`` (or another ending)."""
+    name = path.name.lower()
+    if name.endswith(".osm"):
+        return open
+    if name.endswith(".osm.gz"):
+        import gzip
+
+        return gzip.open
+    if name.endswith(".osm.bz2"):
+        import bz2
+
+        return bz2.open
+    return None
+
+
+def _xml_lines(path: Path):
+    """The text lines of an ``.osm`` XML, plain or compressed (1-based with ``enumerate(..., 1)``), on an error
+    path only; nothing for a ``.pbf``."""
+    import io
+
+    opener = _xml_opener(path)
+    if opener is None:
+        return
+    try:
+        with opener(path, "rb") as f:
+            yield from io.TextIOWrapper(f, encoding="utf-8", errors="replace")
+    except (OSError, EOFError):  # a compressed file cut short: the lines read so far were searched
+        return
 
 
 def _digit_then_e(text: bytes) -> bool:
@@ -165,15 +205,14 @@ def _check_exponent(path: Path, field: str, text: str) -> None:
         return
     pat = re.compile(rf"\b{field}\s*=\s*[\"']{re.escape(text)}[\"']")
     line, eid = None, None
-    with open(path, encoding="utf-8", errors="replace") as f:  # the error path only
-        for number, row in enumerate(f, 1):
-            hit = pat.search(row)
-            if hit:
-                line = number
-                tag = _ELEMENT_OPEN.search(row[:hit.start()])
-                found = _ID_VALUE.search(row[tag.start():]) if tag else None
-                eid = found.group(1) if found else None
-                break
+    for number, row in enumerate(_xml_lines(path), 1):  # the error path only
+        hit = pat.search(row)
+        if hit:
+            line = number
+            tag = _ELEMENT_OPEN.search(row[:hit.start()])
+            found = _ID_VALUE.search(row[tag.start():]) if tag else None
+            eid = found.group(1) if found else None
+            break
     name = "latitude" if field == "lat" else "longitude"
     raise InputError(f"node {name} out of range, got {text!r} (libosmium reads it as 0.0, a valid location)",
                      file=path, line=line, key=f"node {eid}.{field}" if eid else field)
@@ -405,7 +444,7 @@ def _collect(path: Path, note, notes: dict[str, int], *, signal_stop_lines: bool
         raise
     except (RuntimeError, ValueError, osmium.InvalidLocationError) as e:
         # libosmium names the value, not where it is ("illegal id: 'x2'", "can not parse timestamp: 'yesterday'"
-        # were ValueError tracebacks): a plain .osm is searched for it
+        # were ValueError tracebacks): an XML file, plain or compressed, is searched for it
         line, key = _locate_xml_value(path, str(e))
         raise InputError(f"cannot read OSM data ({e})", file=path, line=line, key=key) from None
     return osm
@@ -549,20 +588,13 @@ def _check_node_ranges(nodes, path: Path) -> None:
                          file=path, line=_line_of(path, "node", str(n.ref)), key=f"node {n.ref}.{field}")
 
 
-def _plain_xml(path: Path) -> bool:
-    return path.name.lower().endswith(".osm")
-
-
 def _line_of(path: Path, element: str, eid: str) -> int | None:
-    """The 1-based line of ``<element ... id='eid'`` in a plain ``.osm`` (read line by line, on an
-    error path only), else None."""
-    if not _plain_xml(path):
-        return None
+    """The 1-based line of ``<element ... id='eid'`` in an ``.osm`` XML, plain or compressed (read line by
+    line, on an error path only), else None."""
     pat = re.compile(r"<" + element + r"\s[^>]*?\bid\s*=\s*[\"']" + re.escape(eid) + r"[\"']")
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for i, text in enumerate(f, 1):
-            if pat.search(text):
-                return i
+    for i, text in enumerate(_xml_lines(path), 1):
+        if pat.search(text):
+            return i
     return None
 
 
@@ -574,28 +606,28 @@ _ID_VALUE = re.compile(r"\bid\s*=\s*[\"'](-?\d+)[\"']")
 
 
 def _locate_xml_value(path: Path, message: str) -> tuple[int | None, str | None]:
-    """(line, "element id.attribute") of the first attribute of a plain ``.osm`` whose value ends with the
-    value libosmium's ``message`` quotes last (``wrong format for coordinate: 'abc'``; ``characters after
-    coordinate: '.5'`` of lat='60.1.5'), or of the ``<osm version>`` it refuses, else (None, None)."""
+    """(line, "element id.attribute") of the first attribute of an ``.osm`` XML (plain or compressed) whose
+    value ends with the value libosmium's ``message`` quotes last (``wrong format for coordinate: 'abc'``;
+    ``characters after coordinate: '.5'`` of lat='60.1.5'), or of the ``<osm version>`` it refuses, else
+    (None, None)."""
     version = _VERSION.search(message)
     m = _QUOTED.search(message) or version
-    if not _plain_xml(path) or m is None or not m.group(1):
+    if m is None or not m.group(1):
         return None, None
     if version:  # the <osm> element's, not the XML declaration's
         pat = re.compile(r"<osm\b[^<>]*?\b(version)\s*=\s*[\"']" + re.escape(m.group(1)) + r"[\"']")
     else:
         pat = re.compile(r"(\w+)\s*=\s*[\"'][^\"'<>]*" + re.escape(m.group(1)) + r"[\"']")
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for i, text in enumerate(f, 1):
-            hit = pat.search(text)
-            if hit and version:
-                return i, "osm.version"
-            if hit:
-                tag = _ELEMENT_OPEN.search(text[:hit.start()])
-                elem = tag.group(1) if tag else None
-                eid = _ID_VALUE.search(text[tag.start():]) if tag else None
-                where = f"{elem} {eid.group(1)}" if elem in ("node", "way", "relation") and eid else elem
-                return i, f"{where}.{hit.group(1)}" if where else hit.group(1)
+    for i, text in enumerate(_xml_lines(path), 1):
+        hit = pat.search(text)
+        if hit and version:
+            return i, "osm.version"
+        if hit:
+            tag = _ELEMENT_OPEN.search(text[:hit.start()])
+            elem = tag.group(1) if tag else None
+            eid = _ID_VALUE.search(text[tag.start():]) if tag else None
+            where = f"{elem} {eid.group(1)}" if elem in ("node", "way", "relation") and eid else elem
+            return i, f"{where}.{hit.group(1)}" if where else hit.group(1)
     return None, None
 
 
