@@ -120,3 +120,58 @@ def test_a_gz_that_is_not_gzip_is_left_to_libosmium(tmp_path):
     plain = tmp_path / "plain.osm.gz"  # zlib reads uncompressed data behind a .gz name, Python's gzip does not
     plain.write_bytes(_josm())
     assert [f.id for f in read_vector_map(plain).features] == ["way 10", "way 11"]
+
+
+# --- dataset av2 --history lists the previous sweeps as sensors.lidar_history --------------------------
+def _av2_log(root, n: int = 3):
+    """A log of ``n`` sweeps 5 m apart along a 400 m road, turning 0.1 rad each (derived npz sweeps)."""
+    (root / "sensors" / "lidar").mkdir(parents=True)
+    (root / "map").mkdir()
+    (root / "derived").mkdir()
+    pt = lambda x, y: {"x": x, "y": y, "z": 0.0}  # noqa: E731
+    (root / "map" / "log_map_archive_abc.json").write_text(json.dumps({
+        "drivable_areas": {"1": {"id": 1, "area_boundary": [pt(1000, 1000), pt(1400, 1000), pt(1400, 1012),
+                                                            pt(1000, 1012)]}},
+        "pedestrian_crossings": {}}))
+    sweeps = {}
+    for k in range(n):
+        ts = 1000 + 100 * k
+        T = np.eye(4)
+        T[:2, :2] = [[math.cos(0.1 * k), -math.sin(0.1 * k)], [math.sin(0.1 * k), math.cos(0.1 * k)]]
+        T[:3, 3] = [1100 + 5 * k, 1006, 0]
+        sweeps[str(ts)] = {"city_SE3_egovehicle": T.tolist()}
+        (root / "sensors" / "lidar" / f"{ts}.feather").write_bytes(b"x")
+        # 60 points (the reader wants 50), the first 10 (k + 1) m straight ahead of the sweep
+        xyz = np.c_[np.linspace(10.0 * (k + 1), 30.0 * (k + 1), 60), np.zeros(60), np.zeros(60)]
+        np.savez(root / "derived" / f"{ts}.npz", xyz=xyz.astype(np.float32))
+    (root / "derived" / "sweep_poses.json").write_text(json.dumps({"sweeps": sweeps}))
+
+
+def test_av2_history_lists_the_previous_sweeps_for_the_lidar_segmenter(tmp_path):
+    from bevclassic.builders import build_av2
+    from bevclassic.dataset import validate_dataset
+    from bevclassic.segmentation.lidar import load_sweeps
+
+    _av2_log(tmp_path / "log")
+    assert cli_main(["dataset", "av2", str(tmp_path / "log"), "--lidar", "derived", "--history", "2",
+                     "--out", str(tmp_path / "ds")]) == 0
+    ds, errors, _ = validate_dataset(tmp_path / "ds")
+    assert errors == []
+    a, b, c = ds
+    assert "lidar_history" not in a.sensors  # the first sweep has none before it
+    assert [h["lidar"] for h in c.sensors["lidar_history"]] == ["sensors/log/1000.npz", "sensors/log/1100.npz"]
+    assert [h["lidar"] for h in b.sensors["lidar_history"]] == ["sensors/log/1000.npz"]
+    # each earlier sweep where the log's poses put it: its first point, 10 (k + 1) m ahead of sweep k,
+    # lands at the world point it was seen at
+    sweeps = load_sweeps(c.sensors, ds.root, max_history=8)
+    assert len(sweeps) == 3
+    for k, (cloud, rel) in zip((2, 1, 0), sweeps):  # the current sweep, then the most recent first
+        world = c.pose @ rel
+        x, y = world.transform(cloud.xyz[:, :2])[0]
+        assert (x, y) == pytest.approx((1100 + 5 * k + 10 * (k + 1) * math.cos(0.1 * k),
+                                        1006 + 10 * (k + 1) * math.sin(0.1 * k)), abs=1e-4)
+    # the query history frames stay, at the same relative poses
+    assert [(h.rel_pose.x, h.rel_pose.y, h.rel_pose.yaw) for h in c.history] == [
+        pytest.approx((r["x"], r["y"], r["yaw"])) for r in (h["rel_pose"] for h in c.sensors["lidar_history"])]
+    s = build_av2(tmp_path / "log", tmp_path / "ds0", lidar="derived", history=0)
+    assert s.samples == 3 and all("lidar_history" not in x.sensors for x in validate_dataset(tmp_path / "ds0")[0])

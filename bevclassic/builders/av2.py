@@ -14,8 +14,9 @@ map in the same city frame). Per sweep:
   intensity, ...), or with ``lidar="derived"`` the ``derived/<timestamp>.npz`` arrays
   (``lidar_format: "npz"``, key ``xyz``); ``T_ego_lidar`` is the identity;
 * query: the ground-truth BEV raster from the map at the truth; history: ground-truth query rasters at
-  the previous sweeps' poses, with their exact relative poses (the sweeps themselves are not listed as
-  ``sensors.lidar_history``).
+  the previous sweeps' poses, with their exact relative poses, and the previous sweeps themselves as
+  ``sensors.lidar_history`` (with the same relative poses, from the log's ego poses), which the ``lidar`` and
+  ``fusion`` segmenters accumulate.
 """
 from __future__ import annotations
 
@@ -111,7 +112,8 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
     logdir : the log folder.
     out : dataset folder.
     lidar : "feather" (the raw sweep) or "derived" (``derived/<ts>.npz``).
-    history : ground-truth query frames at the previous sweeps' poses, per sample.
+    history : previous sweeps per sample: ground-truth query frames at their poses (``history``) and the
+        sweeps (``sensors.lidar_history``).
     copy_sensors : copy instead of symlink.
     """
     logdir, out = Path(logdir), Path(out)
@@ -133,7 +135,7 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
             "generator": "bevclassic.builders.build_av2", "log": str(logdir), "map": str(maps[0]),
             "seed": seed, "lidar": lidar, "resolution": resolution, "window_m": window_m,
             "max_offset_m": max_offset_m, "query_m": query_m, "history": history}, indent=2) + "\n")
-        done: list[Pose2D] = []
+        done: list[tuple[Pose2D, dict]] = []  # the sweeps written so far: pose, sensors record
         for i, ts in enumerate(sweeps):
             T = _pose_at(poses, stamps, ts, max_pose_gap_ns, logdir / "city_SE3_egovehicle.feather")
             pose = Pose2D.from_matrix(T)
@@ -154,17 +156,19 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
                 dst.unlink()
             shutil.copyfile(src, dst) if copy_sensors else os.symlink(os.path.abspath(src), dst)
             qrel, qvrel = w.write_query(sid, store.query(pose, qframe), write_valid=True)
-            hist = []
-            for j, hp in enumerate(done[-history:] if history > 0 else []):
+            hist, sweeps_before = [], []
+            record = {"lidar": rel, "lidar_format": fmt, "T_ego_lidar": np.eye(4).tolist()}
+            for j, (hp, hrec) in enumerate(done[-history:] if history > 0 else []):
                 hrel, hvrel = w.write_query(f"{sid}_h{j}", store.query(hp, qframe), write_valid=True)
                 hist.append(HistoryFrame(hrel, pose.inverse() @ hp, hvrel))
+                sweeps_before.append(dict(hrec, rel_pose=(pose.inverse() @ hp).to_dict()))
+            sensors = dict(record, lidar_history=sweeps_before) if sweeps_before else record
             w.add_sample(Sample(id=sid, map=map_rel, window=window, pose=pose, query=qrel,
                                 query_resolution_m=resolution, history=tuple(hist),
-                                context={"night": False, "rain": False},
-                                sensors={"lidar": rel, "lidar_format": fmt, "T_ego_lidar": np.eye(4).tolist()},
+                                context={"night": False, "rain": False}, sensors=sensors,
                                 query_valid=qvrel, extra={"log": log, "timestamp_ns": ts,
                                                           "city_SE3_egovehicle": np.asarray(T).tolist()}))
-            done.append(pose)
+            done.append((pose, record))
             if progress is not None:
                 progress(1)
     return BuildSummary(out, len(sweeps), store.n_maps, store.mode)

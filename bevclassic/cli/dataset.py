@@ -57,8 +57,9 @@ def add_arguments(p):
     a.add_argument("--lidar", choices=("feather", "derived"), default="feather",
                    help="reference the raw feather sweeps or derived/<ts>.npz (default feather)")
     a.add_argument("--history", type=non_negative_int, default=1,
-                   help="ground-truth query frames at the previous sweeps' poses, per sample (default 1; the sweeps "
-                        "themselves are not listed as sensors.lidar_history)")
+                   help="previous sweeps per sample (default 1): ground-truth query frames at their poses "
+                        "(history) and the sweeps themselves (sensors.lidar_history, which the lidar and fusion "
+                        "segmenters accumulate)")
 
     for sp in (n, f, a):
         sp.add_argument("--out", type=path, required=True, help="output dataset folder")
