@@ -175,3 +175,21 @@ def test_av2_history_lists_the_previous_sweeps_for_the_lidar_segmenter(tmp_path)
         pytest.approx((r["x"], r["y"], r["yaw"])) for r in (h["rel_pose"] for h in c.sensors["lidar_history"])]
     s = build_av2(tmp_path / "log", tmp_path / "ds0", lidar="derived", history=0)
     assert s.samples == 3 and all("lidar_history" not in x.sensors for x in validate_dataset(tmp_path / "ds0")[0])
+
+
+# --- map render: a bad --res / --window is a usage error (exit 2), as the README's exit codes say ----------
+@pytest.mark.parametrize("args, words", [
+    (["--window", "100", "100", "0", "0"], "inverted or empty"),
+    (["--window", "nan", "0", "100", "100"], "window must be 4 finite numbers (x_min, y_min, x_max, y_max), got"),
+    (["--window", "5000", "5000", "5100", "5100"], "lies wholly outside the map (bounds [0.0, 0.0, 600.0, 600.0])"),
+    (["--res", "0"], "must be a positive number"),
+])
+def test_map_render_bad_window_or_resolution_exits_2(tmp_path, capsys, args, words):
+    from pathlib import Path
+
+    demo = Path(__file__).resolve().parents[1] / "maps" / "demo_town.geojson"
+    out = tmp_path / "m.png"
+    assert cli_main(["map", "render", str(demo), *args, "--out", str(out)]) == 2  # was 1, "failed"
+    err = capsys.readouterr().err
+    assert words in err and "'--" in err and err.count("window must be") <= 1, err  # was said twice
+    assert not out.exists()

@@ -306,19 +306,20 @@ def _square_geojson(tmp_path):
     return p
 
 
-@pytest.mark.parametrize("args, message", [
+# a flag's bad value is a usage error (2); a raster above the limit is a failure (1): the map is that big
+@pytest.mark.parametrize("args, message, code", [
     # 20 km x 20 km at 0.5 m/px took 2 min and 18.8 GB; 0.0001 m/px died with _ArrayMemoryError
-    (["--window", "0", "0", "20000", "20000", "--res", "0.5"], "26.83 GiB, above the 2048 MiB raster limit"),
-    (["--res", "0.0001"], "above the 2048 MiB raster limit"),
-    (["--window", "100", "100", "0", "0"], "'--window'.*inverted or empty"),      # rendered 1 x 1 px before
-    (["--window", "0", "0", "0", "100"], "'--window'.*inverted or empty"),
-    (["--window", "500", "500", "600", "600"], "'--window'.*wholly outside the map"),  # empty raster before
-    (["--window", "nan", "0", "100", "100"], "'--window'.*4 finite numbers"),      # traceback before
-    (["--res", "-1"], "'--res'.*positive"), (["--res", "nan"], "'--res'.*positive"),
-    (["--res", "0"], "'--res'.*positive"), (["--res", "inf"], "'--res'.*positive"),
-    (["--max-raster-mb", "-5"], "'--max-raster-mb'.*positive"),
+    (["--window", "0", "0", "20000", "20000", "--res", "0.5"], "26.83 GiB, above the 2048 MiB raster limit", 1),
+    (["--res", "0.0001"], "above the 2048 MiB raster limit", 1),
+    (["--window", "100", "100", "0", "0"], "'--window'.*inverted or empty", 2),      # rendered 1 x 1 px before
+    (["--window", "0", "0", "0", "100"], "'--window'.*inverted or empty", 2),
+    (["--window", "500", "500", "600", "600"], "'--window'.*wholly outside the map", 2),  # empty raster before
+    (["--window", "nan", "0", "100", "100"], "'--window'.*4 finite numbers", 2),      # traceback before
+    (["--res", "-1"], "'--res'.*positive", 2), (["--res", "nan"], "'--res'.*positive", 2),
+    (["--res", "0"], "'--res'.*positive", 2), (["--res", "inf"], "'--res'.*positive", 2),
+    (["--max-raster-mb", "-5"], "'--max-raster-mb'.*positive", 2),
 ])
-def test_map_render_refuses_bad_windows_and_huge_rasters_in_one_line(tmp_path, capsys, args, message):
+def test_map_render_refuses_bad_windows_and_huge_rasters_in_one_line(tmp_path, capsys, args, message, code):
     import re
     import tracemalloc
 
@@ -331,7 +332,7 @@ def test_map_render_refuses_bad_windows_and_huge_rasters_in_one_line(tmp_path, c
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     err = capsys.readouterr().err.strip()
-    assert rc == 1 and len(err.splitlines()) == 1 and re.search(message, err), err
+    assert rc == code and len(err.splitlines()) == 1 and re.search(message, err), err
     assert not out.exists() and peak < 50 * 2 ** 20                 # refused before allocating
 
 

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from .._io import atomic_write_text, check_out_file, check_own_file
-from . import path
+from . import failed, path
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
 MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
@@ -85,12 +85,18 @@ def run(args) -> int:
     from ..vector import rasterize, read_vector_map
     from ..vector.rasterize import check_resolution, window_frame
 
+    from ..errors import InputError
+
     if args.map_command == "render":
-        # arguments first: a bad --res/--window/--max-raster-mb fails before a big map is read
-        set_max_raster_mb(args.max_raster_mb)
-        check_resolution(args.res)
-        if args.window is not None:
-            window_frame(args.window, args.res)
+        # arguments first: a bad --res/--window/--max-raster-mb fails before a big map is read, as the usage
+        # error it is (2: the command line needs changing, not the map)
+        try:
+            set_max_raster_mb(args.max_raster_mb)
+            check_resolution(args.res)
+            if args.window is not None:
+                window_frame(args.window, args.res)
+        except InputError as e:
+            return failed(args, str(e), 2)
     vmap = read_vector_map(args.map, args.format)
     if args.map_command == "info":
         print(vmap.summary())
@@ -103,7 +109,12 @@ def run(args) -> int:
         for line in vmap.repairs:
             print(f"repair    {line}")
         return 0
-    frame = window_frame(args.window if args.window else vmap.bounds, args.res, map_bounds=vmap.bounds)
+    try:
+        frame = window_frame(args.window if args.window else vmap.bounds, args.res, map_bounds=vmap.bounds)
+    except InputError as e:
+        if args.window is None:  # the map's own bounds: the map is at fault
+            raise
+        return failed(args, str(e), 2)  # a --window wholly outside the map: the argument needs changing
     t0 = time.process_time()
     raster = rasterize(vmap, frame)
     dt = time.process_time() - t0

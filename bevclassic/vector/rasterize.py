@@ -89,7 +89,7 @@ def window_frame(window: Sequence[float], resolution: float, *, map_bounds: Sequ
     try:  # the one parser of four numbers: text ("1289" read as 1, 2, 8, 9) and bools are refused
         w = four_numbers(window, "window")
     except (TypeError, ValueError) as e:
-        raise InputError(f"window must be 4 finite numbers x0 y0 x1 y1: {e}", key=key) from None
+        raise InputError(str(e), key=key) from None  # "window must be 4 finite numbers (x_min, ...), got ..."
     x0, y0, x1, y1 = w
     if not (x1 > x0 and y1 > y0):
         raise InputError(f"window [{x0:g}, {y0:g}, {x1:g}, {y1:g}] is inverted or empty: "
