@@ -202,12 +202,14 @@ def is_index_file(path: str | Path) -> bool:
     return head[:4] == b"PK\x03\x04" and b"__meta__.npy" in head
 
 
-def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: bool = True):
+def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: bool = True, verify: bool = False):
     """Read an index written by :func:`save_index`.
 
     Raises InputError naming the file when it is not an index, was written by another
-    version, holds arrays other than its metadata promises, or (with ``key``) was built
-    for another map or configuration.
+    version, holds arrays other than its metadata promises, (with ``key``) was built
+    for another map or configuration, or (with ``verify``) holds a member whose bytes fail its CRC.
+    ``verify`` reads the whole file (0.04 s for a 60 MB index): a memory-mapped array is otherwise read only
+    where a search touches it, so bytes changed on disk would go into poses unseen.
     """
     path = Path(path)
     if not path.is_file():
@@ -224,6 +226,10 @@ def load_index(path: str | Path, index_cls, *, key: str | None = None, mmap: boo
             if key is not None and meta.get("key") != key:
                 raise InputError("map index was built for another map file or retriever configuration: "
                                  "stale, rebuild it with `bevclassic index`", file=path, key="key")
+            bad = z.testzip() if verify else None
+            if bad is not None:
+                raise InputError(f"corrupt map index: member {bad} fails its CRC check (changed on disk since "
+                                 "it was written)", file=path, key=bad[:-4] if bad.endswith(".npy") else bad)
             arrays = {}
             for name, (shape, dtype) in meta["arrays"].items():
                 info = infos.get(name)
@@ -527,33 +533,34 @@ class MapIndexStore:
         return index
 
 
-def read_index(path: str | Path, retriever, key: str, *, cached: bool = True):
-    """The valid index of ``retriever`` at ``path`` (:func:`load_index` with ``key``: InputError when it
-    is missing, stale, corrupt or not an index). A file of the cache (``cached``) is read under its shared
-    lock, so that a pruner in another process does not remove it midway (once read, its arrays are mapped
-    and its removal harmless), and touched (used: the last file :func:`prune_cache` removes); a file the
-    user named is neither locked nor touched."""
+def read_index(path: str | Path, retriever, key: str, *, cached: bool = True, verify: bool = False):
+    """The valid index of ``retriever`` at ``path`` (:func:`load_index` with ``key`` and ``verify``: InputError
+    when it is missing, stale, corrupt or not an index). A file of the cache (``cached``) is read under its
+    shared lock, so that a pruner in another process does not remove it midway (once read, its arrays are
+    mapped and its removal harmless), and touched (used: the last file :func:`prune_cache` removes); a file
+    the user named is neither locked nor touched."""
     with index_lock(path, exclusive=False) if cached else contextlib.nullcontext():
-        index, _ = load_index(path, _index_class(retriever), key=key)
+        index, _ = load_index(path, _index_class(retriever), key=key, verify=verify)
         if cached:
             touch(path)
     return index
 
 
 def build_and_save(path: str | Path, retriever, key: str, load_map, *, cached: bool = True, force: bool = False,
-                   built=None, unsaved_ok: bool = False, about: dict | None = None):
+                   built=None, unsaved_ok: bool = False, about: dict | None = None, verify: bool = False):
     """Build the index of ``retriever`` for the map ``load_map()`` gives (or take ``built``), save it at
     ``path`` and return it read back (memory-mapped: processes that load one file share its pages) with
     what happened: ``(index, "built")``.
 
     A file of the cache (``cached``) is built under its exclusive lock (which a loader and a pruner
     elsewhere respect) and, unless ``force``, first loaded if valid: another process may have built it
-    while this one waited (``(index, "loaded")``, touched). A file the user named is built without a lock.
+    while this one waited (``(index, "loaded")``, touched; ``verify``: its bytes checked whole, as
+    :func:`load_index` does). A file the user named is built without a lock.
     A save that fails raises its OSError, or with ``unsaved_ok`` gives ``(index, "built-unsaved")``."""
     with index_lock(Path(path)) if cached else contextlib.nullcontext():
         if cached and not force:
             try:
-                index, _ = load_index(path, _index_class(retriever), key=key)
+                index, _ = load_index(path, _index_class(retriever), key=key, verify=verify)
             except InputError:
                 pass  # missing, stale or corrupt: built and replaced
             else:

@@ -193,3 +193,26 @@ def test_map_render_bad_window_or_resolution_exits_2(tmp_path, capsys, args, wor
     err = capsys.readouterr().err
     assert words in err and "'--" in err and err.count("window must be") <= 1, err  # was said twice
     assert not out.exists()
+
+
+# --- bevclassic index says "up to date" only of an index whose bytes check out -------------------------
+def test_index_rebuilds_a_cached_index_whose_bytes_changed_on_disk(tmp_path, capsys):
+    import zipfile
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+    assert cli_main(["index", str(tmp_path / "d")]) == 0
+    (npz,) = (tmp_path / "d" / ".cache" / "index").glob("*.npz")
+    good = npz.read_bytes()
+    with zipfile.ZipFile(npz) as z:  # the middle of the finest level's array
+        info = z.getinfo("final.npy")
+        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + info.file_size // 2
+    raw = bytearray(good)
+    raw[at:at + 64] = bytes(b ^ 0xFF for b in raw[at:at + 64])
+    npz.write_bytes(bytes(raw))
+    capsys.readouterr()
+    assert cli_main(["index", str(tmp_path / "d")]) == 0
+    out, err = capsys.readouterr()
+    assert "member final.npy fails its CRC check" in err and "rebuilding" in err, (out, err)  # was "up to date"
+    assert "built in" in out and npz.read_bytes() == good
+    assert cli_main(["index", str(tmp_path / "d")]) == 0 and "up to date" in capsys.readouterr().out

@@ -111,7 +111,9 @@ def run(args) -> int:
     for name, out, key in jobs:
         if not args.force and out.is_file():
             try:
-                MI.read_index(out, retriever, key, cached=cached is not None)  # a cache file: touched, pruned last
+                # "up to date" is said of bytes read whole (an eval reads only the pages its searches touch);
+                # a cache file: touched, pruned last
+                MI.read_index(out, retriever, key, cached=cached is not None, verify=True)
                 print(f"{name}: up to date  {out}")
                 continue
             except InputError as e:
@@ -123,7 +125,8 @@ def run(args) -> int:
         # a cache file under the lock an eval's MapIndexStore takes: it waits and loads this file, and
         # pruning in another process leaves a file alone while it is built and saved
         index, how = MI.build_and_save(out, retriever, key, lambda: load(name), cached=cached is not None,
-                                       force=args.force, about=MI.index_about(png_of(name), retriever))
+                                       force=args.force, about=MI.index_about(png_of(name), retriever),
+                                       verify=True)
         if how == "loaded":  # an eval (or another index run) built it while this one waited
             print(f"{name}: built meanwhile by another process  {out}")
             continue
