@@ -216,3 +216,25 @@ def test_index_rebuilds_a_cached_index_whose_bytes_changed_on_disk(tmp_path, cap
     assert "member final.npy fails its CRC check" in err and "rebuilding" in err, (out, err)  # was "up to date"
     assert "built in" in out and npz.read_bytes() == good
     assert cli_main(["index", str(tmp_path / "d")]) == 0 and "up to date" in capsys.readouterr().out
+
+
+# --- eval into a folder of another tool's predictions: a huge line is not read whole ---------------------
+def test_scan_for_foreign_lines_reads_no_line_past_the_readers_cap(tmp_path, monkeypatch):
+    import tracemalloc
+
+    from bevclassic import evaluation as E
+
+    monkeypatch.setattr(E, "MAX_LINE_BYTES", 2 ** 20, raising=False)  # the readers' 64 MB, scaled down
+    p = tmp_path / "predictions.jsonl"
+    with open(p, "wb") as f:
+        f.write(b'{"id": "x", "pad": "' + b"a" * (24 * 2 ** 20) + b'"}\n')
+    tracemalloc.start()
+    assert E._holds_foreign_lines(p)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 4 * 2 ** 20, peak  # was 48 MB: the line and its strip()ped copy (a 400 MB line: 895 MB RSS)
+    ours = tmp_path / "ours.jsonl"
+    ours.write_text('{"id": "a", "sample_digest": "1"}\n\n{"id": "b", "sample_digest": "2"}\n')
+    assert not E._holds_foreign_lines(ours)
+    ours.write_text('{"id": "a", "sample_digest": "1"}\n{"id": "b"}\n')
+    assert E._holds_foreign_lines(ours)
