@@ -17,7 +17,7 @@ from typing import Any, Iterator, Sequence
 
 from .errors import BevError, DatasetError, InputError
 
-__all__ = ["load_json", "json_loads", "read_jsonl", "MAX_LINE_BYTES", "not_a_file", "atomic_writer",
+__all__ = ["load_json", "json_loads", "read_jsonl", "MAX_LINE_BYTES", "SMALL_JSON_BYTES", "not_a_file", "atomic_writer",
            "atomic_write_bytes", "atomic_write_text", "named_os_error", "is_empty_path", "check_not_empty",
            "empty_path_message", "check_out_dir", "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE",
            "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
@@ -50,13 +50,27 @@ def not_a_file(path: str | Path, what: str = "file") -> str:
     return f"{what} not found"
 
 
-def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError) -> Any:
+#: the largest small JSON file (a dataset header, a map's sidecar, a settings or calibration file) read: a
+#: dataset.json holding a million samples was read and parsed whole (66 MB: 362 MB RSS), its samples ignored
+SMALL_JSON_BYTES = 16 * 2 ** 20
+
+
+def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError,
+              max_bytes: int | None = None, too_big: str = "") -> Any:
     """Parse a JSON file; a missing file, malformed JSON or non-UTF-8 bytes raise ``error``
     naming the file (and the line for malformed JSON). ``what`` names the file in the
-    not-found message ("map file", "nuScenes table" ...)."""
+    not-found message ("map file", "nuScenes table" ...). A file above ``max_bytes`` is refused unread,
+    ``too_big`` saying what belongs elsewhere."""
     path = Path(path)
     if not path.is_file():
         raise error(not_a_file(path, what), file=path)
+    size = path.stat().st_size
+    if max_bytes is not None and size > max_bytes:
+        def amount(n: int) -> str:
+            return f"{n / 2 ** 20:.1f} MiB" if n >= 2 ** 20 else f"{n} bytes"
+
+        raise error(f"{amount(size)}, above the {amount(max_bytes)} such a file holds"
+                    + (f" ({too_big})" if too_big else ""), file=path)
     try:
         # utf-8-sig: a byte-order mark (some Windows editors write one) is not an error
         return json_loads(path.read_text(encoding="utf-8-sig"))

@@ -21,7 +21,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Iterator, Mapping
 
-from ._io import json_loads, load_json
+from ._io import SMALL_JSON_BYTES, json_loads, load_json
 from .errors import ConfigError, ConfigFileError
 
 __all__ = ["from_mapping", "to_mapping", "parse_overrides", "expand_dotted", "apply_overrides", "fields_of", "Range",
@@ -290,7 +290,7 @@ def load_config_json(path) -> Any:
     """Parse a JSON file of settings (a preset file, a p_2m table); a missing file, malformed or too deeply
     nested JSON raise :class:`~bevclassic.errors.ConfigFileError` (an InputError and a ConfigError) naming
     the file (and the line)."""
-    return load_json(path, what="settings file", error=ConfigFileError)
+    return load_json(path, what="settings file", error=ConfigFileError, max_bytes=SMALL_JSON_BYTES)
 
 
 def _parse_value(text: str, key: str) -> Any:

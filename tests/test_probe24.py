@@ -238,3 +238,37 @@ def test_scan_for_foreign_lines_reads_no_line_past_the_readers_cap(tmp_path, mon
     assert not E._holds_foreign_lines(ours)
     ours.write_text('{"id": "a", "sample_digest": "1"}\n{"id": "b"}\n')
     assert E._holds_foreign_lines(ours)
+
+
+# --- a small JSON file (dataset header, sidecar, settings) above its size is refused unread --------------
+def test_a_dataset_header_holding_the_samples_is_refused_unread(tmp_path, monkeypatch, capsys):
+    import bevclassic.dataset.reader as R
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+    header = json.loads((tmp_path / "d" / "dataset.json").read_text())
+    sample = json.loads((tmp_path / "d" / "samples.jsonl").read_text().splitlines()[0])
+    # the samples written into dataset.json (as a JSON array, beside the header's keys): 1,000,000 of them
+    # (329 MB) took 1.6 GB and 26 s, then validate called the dataset valid with the one samples.jsonl line
+    big = dict(header, samples=[sample] * 4000)
+    (tmp_path / "d" / "dataset.json").write_text(json.dumps(big))
+    assert (tmp_path / "d" / "dataset.json").stat().st_size > 2 ** 20
+    monkeypatch.setattr(R, "SMALL_JSON_BYTES", 2 ** 20, raising=False)  # the 16 MiB cap, scaled down
+    capsys.readouterr()
+    assert cli_main(["validate", str(tmp_path / "d")]) == 1
+    out, err = capsys.readouterr()
+    err += out
+    assert "dataset.json" in err and "the samples go in samples.jsonl" in err, err
+    (tmp_path / "d" / "dataset.json").write_text(json.dumps(header))
+    assert cli_main(["validate", str(tmp_path / "d")]) == 0
+
+
+def test_load_json_refuses_a_file_above_max_bytes_unread(tmp_path):
+    from bevclassic._io import SMALL_JSON_BYTES, load_json
+
+    p = tmp_path / "town.json"
+    p.write_text(json.dumps({"resolution_m": 0.5, "bounds": [0, 0, 100, 100], "pad": "x" * 2000}))
+    assert load_json(p, max_bytes=4096)["resolution_m"] == 0.5
+    with pytest.raises(DatasetError, match=r"town.json: \d+ bytes, above the 1024 bytes such a file holds \(why\)"):
+        load_json(p, max_bytes=1024, too_big="why", error=DatasetError)
+    assert SMALL_JSON_BYTES >= 2 ** 20  # a p_2m table (130 KB) and any header fit

@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .._checks import is_finite_number
-from .._io import load_json
+from .._io import SMALL_JSON_BYTES, load_json
 from ..errors import InputError
 
 __all__ = ["Camera", "read_image", "cameras_from_sensors", "nuscenes_rig", "NUSCENES_CAMERAS", "mounting_problem"]
@@ -354,7 +354,7 @@ def nuscenes_rig(calib_path: str | Path, *, names: Sequence[str] = NUSCENES_CAME
         Naming the file and the dotted key of a missing, non-numeric or non-finite field.
     """
     path = Path(calib_path)
-    d = load_json(path, what="calibration file")
+    d = load_json(path, what="calibration file", max_bytes=SMALL_JSON_BYTES)
 
     def obj(v, key):
         if not isinstance(v, Mapping):

@@ -8,7 +8,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .._checks import finite_number
-from .._io import load_json
+from .._io import SMALL_JSON_BYTES, load_json
 from ..errors import DatasetError, InputError
 from ..geometry import MapFrame, Pose2D
 from ..lidar.io import LIDAR_FORMATS  # one list, owned by the readers
@@ -39,7 +39,7 @@ def _bounds(v, *, file, line, key) -> tuple[float, float, float, float]:
 def read_georeference(sidecar):
     """The :class:`~bevclassic.geometry.MapFrame` a base map's sidecar JSON gives (``resolution_m``, ``bounds``),
     every problem a :class:`~bevclassic.errors.DatasetError` naming the sidecar and the key."""
-    d = load_json(sidecar, what="georeference sidecar", error=DatasetError)
+    d = load_json(sidecar, what="georeference sidecar", error=DatasetError, max_bytes=SMALL_JSON_BYTES)
     if not isinstance(d, Mapping):  # a list was an AttributeError traceback
         raise DatasetError("must be a JSON object", file=sidecar)
     for k in ("resolution_m", "bounds"):

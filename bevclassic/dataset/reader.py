@@ -9,7 +9,7 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from .._io import WRITE_LOCK, check_not_empty, load_json, not_a_file, read_jsonl
+from .._io import SMALL_JSON_BYTES, WRITE_LOCK, check_not_empty, load_json, not_a_file, read_jsonl
 from ..errors import DatasetError, InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
@@ -34,8 +34,14 @@ def png_header(path: Path) -> tuple[int, int, int, int]:
     return ihdr
 
 
+#: why a dataset.json is no bigger than a few hundred bytes
+_HEADER_TOO_BIG = ("a dataset header holds format, version, classes and the grid; the samples go in samples.jsonl, "
+                   "one a line")
+
+
 def _header_allows_outside(path: Path) -> bool:
-    flag = load_json(path, what="dataset header", error=DatasetError).get("allow_outside_paths", False)
+    flag = load_json(path, what="dataset header", error=DatasetError, max_bytes=SMALL_JSON_BYTES,
+                     too_big=_HEADER_TOO_BIG).get("allow_outside_paths", False)
     if not isinstance(flag, bool):
         raise DatasetError(f"must be true or false, got {flag!r}", file=path, key="allow_outside_paths")
     return flag
@@ -126,7 +132,8 @@ class Dataset:
             run = run if isinstance(run, str) else None
             raise DatasetError("not found: this folder is an eval run folder (config.json, predictions.jsonl), not "
                                "a dataset" + (f"; its dataset is {run}" if run else ""), file=path)
-        d = load_json(path, what="dataset header (every dataset needs one)", error=DatasetError)
+        d = load_json(path, what="dataset header (every dataset needs one)", error=DatasetError,
+                      max_bytes=SMALL_JSON_BYTES, too_big=_HEADER_TOO_BIG)
         if not isinstance(d, Mapping):
             raise DatasetError("must be a JSON object", file=path)
         if d.get("format") != FORMAT_NAME:
