@@ -272,3 +272,20 @@ def test_load_json_refuses_a_file_above_max_bytes_unread(tmp_path):
     with pytest.raises(DatasetError, match=r"town.json: \d+ bytes, above the 1024 bytes such a file holds \(why\)"):
         load_json(p, max_bytes=1024, too_big="why", error=DatasetError)
     assert SMALL_JSON_BYTES >= 2 ** 20  # a p_2m table (130 KB) and any header fit
+
+
+# --- localize: the decision's value stands in the column of the other lines' values ---------------------
+@pytest.mark.parametrize("extra, decision", [([], "ACCEPT"), (["--set", "calibration=none"], "UNRATED")])
+def test_localize_lines_up_its_decision_with_the_other_values(tmp_path, capsys, extra, decision):
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+    sid = json.loads((tmp_path / "d" / "samples.jsonl").read_text().splitlines()[0])["id"]
+    capsys.readouterr()
+    assert cli_main(["localize", str(tmp_path / "d"), "--id", sid, "--out", str(tmp_path / "b"), *extra]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    head = next(ln for ln in lines if ln.startswith(f"  {decision} "))
+    pose = next(ln for ln in lines if ln.startswith("  pose "))
+    def column(line: str) -> int:  # where the value after the label starts
+        return len(line) - len(line[2:].split(None, 1)[1])
+
+    assert column(head) == column(pose) == 12, (head, pose)  # UNRATED's stood one further right

@@ -67,7 +67,8 @@ def run(args) -> int:
             print(f"bevclassic localize: note: {why}", file=sys.stderr)
         return 0
     print(f"{args.sample_id}: {verdict}")
-    print(f"  {decision}    {p_text}" + (f" (threshold accept_p_2m {b['accept_p_2m']:.2f})" if decided else ""))
+    # the value in the column of the lines below ("pose      x=..."): UNRATED, a letter longer, pushed it one right
+    print(f"  {decision:<10}{p_text}" + (f" (threshold accept_p_2m {b['accept_p_2m']:.2f})" if decided else ""))
     if why:
         print(f"  note      {why}")
     if b["pose"]:
