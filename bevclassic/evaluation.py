@@ -1212,5 +1212,10 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
         rows.append(("misses lost by", ", ".join(parts)))
     t = metrics.get("timing") or {}
     if t.get("mean_cpu_ms") is not None:
-        rows.append(("CPU per query", f"{t['mean_cpu_ms']:.0f} ms"))
+        from .report import index_build_ms
+
+        index = index_build_ms(metrics)
+        rows.append(("CPU per query", f"{t['mean_cpu_ms']:.0f} ms" + (
+            f" (with building map indexes, once per map: {index:.0f} ms a query of wall time)" if index is not None
+            else "")))
     return rows

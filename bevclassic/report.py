@@ -11,6 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from ._checks import is_finite_number
+
 __all__ = ["PAPER", "pct", "write_report", "render_report", "compare_table", "load_run"]
 
 #: BEVMapMatch (Sural & Rajkumar), nuScenes val; strings because some are ranges.
@@ -402,11 +404,34 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     if taken:  # the preset column names the config of the lines eval localized, not of these
         notes.append(f"lines another tool wrote are scored in {', '.join(taken)}: the preset column does not name "
                      f"what wrote them")
+    built = [(name, index_build_ms(m)) for name, m, _ in runs]
+    if any(ms is not None for _, ms in built) and any(ms is None for _, ms in built):
+        # the same configuration read 397 against 161 ms a query: the first run of a dataset built its map's index
+        # (2.9 s in its first query's CPU), the next read it from the cache
+        parts = ", ".join(f"{name} ({ms:.0f} ms a query of wall time)" for name, ms in built if ms is not None)
+        notes.append(f"the CPU ms/query of {parts} includes building map indexes (once per map), the other runs' "
+                     f"does not (read from the cache): that column is not like for like (an eval into a new --out "
+                     f"reads the index now cached)")
     raw = [name for name, m, _ in runs if m.get("p_2m_uncalibrated")]
     if raw:  # their ECE and coverage describe a score the p_2m tables were not fitted for
         notes.append(f"the p_2m of {', '.join(raw)} is not calibrated (its aligner lacks the evidence the tables "
                      f"were fitted on): its integrity columns are not comparable")
     return notes
+
+
+#: the share of a run's CPU per query its map-index builds may take before eval and eval-compare say so
+INDEX_SHARE_NOTED = 0.05
+
+
+def index_build_ms(m: dict) -> float | None:
+    """The mean ms per query a run spent building map indexes (metrics.json ``timing.stage_mean_ms.index``: the
+    first query of a map builds its index, the next ones view it), when that is at least
+    :data:`INDEX_SHARE_NOTED` of its CPU per query; else None (an index read from the cache costs ~1 ms)."""
+    timing = m.get("timing") or {}
+    cpu, index = timing.get("mean_cpu_ms"), (timing.get("stage_mean_ms") or {}).get("index")
+    if not (is_finite_number(cpu) and is_finite_number(index)) or cpu <= 0:
+        return None
+    return float(index) if index >= INDEX_SHARE_NOTED * cpu else None
 
 
 def _covered(m: dict) -> int | None:

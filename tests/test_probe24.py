@@ -289,3 +289,27 @@ def test_localize_lines_up_its_decision_with_the_other_values(tmp_path, capsys, 
         return len(line) - len(line[2:].split(None, 1)[1])
 
     assert column(head) == column(pose) == 12, (head, pose)  # UNRATED's stood one further right
+
+
+# --- a run's CPU per query that holds its map index's build is said to hold it --------------------------
+def test_eval_and_eval_compare_say_when_cpu_per_query_holds_an_index_build(tmp_path, capsys):
+    d = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(d), "--samples", "3", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+    capsys.readouterr()
+    assert cli_main(["eval", str(d), "--out", str(tmp_path / "first"), "--no-plots", "-q"]) == 0
+    first = capsys.readouterr().out
+    assert cli_main(["eval", str(d), "--out", str(tmp_path / "second"), "--no-plots", "-q"]) == 0
+    second = capsys.readouterr().out
+    m1, m2 = (json.loads((tmp_path / r / "metrics.json").read_text()) for r in ("first", "second"))
+    index1, index2 = (m["timing"]["stage_mean_ms"]["index"] for m in (m1, m2))
+    assert index1 > 10 * index2  # the first built the map's index, the second read it from the cache
+    line1 = next(ln for ln in first.splitlines() if "CPU per query" in ln)
+    line2 = next(ln for ln in second.splitlines() if "CPU per query" in ln)
+    assert f"(with building map indexes, once per map: {index1:.0f} ms a query of wall time)" in line1, line1
+    assert "building" not in line2, line2
+    assert cli_main(["eval-compare", str(tmp_path / "first"), str(tmp_path / "second")]) == 0
+    err = capsys.readouterr().err
+    assert f"the CPU ms/query of first ({index1:.0f} ms a query of wall time) includes building map indexes" in err
+    assert cli_main(["eval-compare", str(tmp_path / "second"), str(tmp_path / "second")]) == 2  # given twice
+    capsys.readouterr()
