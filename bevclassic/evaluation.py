@@ -625,6 +625,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         finally:
             writer.close()
         wall = time.perf_counter() - t0
+        if todo:
+            for text in _unsaved_indexes(ds, [s.map for s in todo], args.retriever):
+                tell(text)
 
         preds = read_predictions(pred_path)
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
@@ -926,6 +929,25 @@ def _index_of_other_config(ds: Dataset, uses: Mapping[str, int], retriever, max_
             out.append(f"map index of {m}: the cache holds it only for another configuration ({others[0]}"
                        f"{f'; and {len(others) - 1} more' if len(others) > 1 else ''}), so this run builds its "
                        f"own; to build it ahead, run `bevclassic index` with this run's --preset / --set")
+    return out
+
+
+def _unsaved_indexes(ds: Dataset, maps: Sequence[str], retriever, max_maps: int = 20) -> list[str]:
+    """A note per map (of the first ``max_maps``) this run localized on whose index should now be in the cache
+    (a map that serves several samples) but is not: its save failed (a full disk), which each process met alone
+    and took in its stride (``built-unsaved``), so every run built it again without a word."""
+    from .mapindex import cache_dir, cache_file, index_key, one_sample_map, samples_per_map, supports_map_index
+
+    if not supports_map_index(retriever) or _unusable_index_cache(ds):  # that one was said before the run
+        return []
+    uses = samples_per_map(ds.samples)
+    folder = cache_dir(ds.root)
+    out = []
+    for m in [m for m in dict.fromkeys(maps) if not one_sample_map(uses, m)][:max_maps]:
+        png = ds.path(m)
+        if png.is_file() and not cache_file(folder, m, index_key(png, ds.classes, retriever)).is_file():
+            out.append(f"map index of {m}: built, but not saved in {folder} (a full disk? `bevclassic index` "
+                       f"says why): the next run builds it again")
     return out
 
 

@@ -313,3 +313,30 @@ def test_eval_and_eval_compare_say_when_cpu_per_query_holds_an_index_build(tmp_p
     assert f"the CPU ms/query of first ({index1:.0f} ms a query of wall time) includes building map indexes" in err
     assert cli_main(["eval-compare", str(tmp_path / "second"), str(tmp_path / "second")]) == 2  # given twice
     capsys.readouterr()
+
+
+# --- eval says when a shared map's index could not be saved (a full disk) -------------------------------
+def test_eval_says_when_a_map_index_could_not_be_saved(tmp_path, monkeypatch):
+    import errno
+
+    import bevclassic as bc
+    from bevclassic import mapindex
+
+    d = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(d), "--samples", "2", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+
+    def full(path, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(mapindex, "save_index", full)
+    notes: list[str] = []
+    run = bc.evaluate(d, tmp_path / "r", plots=False, on_note=notes.append)
+    assert run.metrics["n_samples"] == 2  # localized all the same, from the index built in memory
+    unsaved = [n for n in notes if "map index of maps/town.png: built, but not saved" in n]
+    assert len(unsaved) == 1 and "the next run builds it again" in unsaved[0], notes  # was said nowhere
+    monkeypatch.undo()
+    notes.clear()
+    bc.evaluate(d, tmp_path / "r2", plots=False, on_note=notes.append)
+    assert not [n for n in notes if "not saved" in n], notes
+    assert list((d / ".cache" / "index").glob("town-*.npz"))
