@@ -12,6 +12,7 @@ the ego origin at the raster's centre). Either may be a single-channel uint8 bit
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -58,6 +59,12 @@ def _layers(a: Any, classes: Sequence[str], what: str) -> np.ndarray:
             raise ValueError(f"{what}: a (C, H, W) stack must hold numbers, got {arr.dtype}")
         if arr.dtype != bool and arr.size:
             lo, hi = float(np.min(arr)), float(np.max(arr))  # NaN propagates into both
+            if math.isnan(lo) or math.isnan(hi):  # "got nan to nan" said neither how many nor where
+                bad = np.isnan(arr)
+                c, r, k = (int(i[0]) for i in np.nonzero(bad))
+                raise ValueError(f"{what}: a (C, H, W) stack must hold values in [0, 1]; it holds "
+                                 f"{int(bad.sum())} NaN value(s) (the first at layer {c} ({classes[c]}), row {r}, "
+                                 f"column {k}): np.nan_to_num(a) reads them as absent")
             if not (0.0 <= lo and hi <= 1.0):  # -1 read as "nothing there", 0/255 as certain
                 raise ValueError(f"{what}: a (C, H, W) stack must hold values in [0, 1], got {lo:g} to {hi:g}")
         return arr

@@ -340,3 +340,23 @@ def test_eval_says_when_a_map_index_could_not_be_saved(tmp_path, monkeypatch):
     bc.evaluate(d, tmp_path / "r2", plots=False, on_note=notes.append)
     assert not [n for n in notes if "not saved" in n], notes
     assert list((d / ".cache" / "index").glob("town-*.npz"))
+
+
+# --- bc.localize: a map or query stack holding NaN says how many and where ----------------------------------
+@pytest.mark.parametrize("what", ["map", "query"])
+def test_a_stack_holding_nan_is_refused_naming_the_first_one(what):
+    import bevclassic as bc
+
+    stack = np.zeros((len(bc.CLASSES), 400, 400), np.float32)
+    stack[0, 190:210, :] = 1.0
+    stack[0, :, 100:115] = 1.0
+    world = bc.MapRaster(stack.astype(bool), bc.CLASSES, bc.MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
+    query = bc.render_query(world, bc.Pose2D(60.0, 100.0, 0.3)).layers.copy()
+    bad = stack if what == "map" else query
+    bad[2, 5, 7] = np.nan
+    bad[4, 9, 9] = np.nan
+    with pytest.raises(ValueError) as e:
+        bc.localize(query, stack, resolution=0.5, bounds=(0, 0, 200, 200))
+    # was "a (C, H, W) stack must hold values in [0, 1], got nan to nan"
+    assert f"{what}: a (C, H, W) stack must hold values in [0, 1]; it holds 2 NaN value(s) (the first at layer 2 " \
+           f"(walkway), row 5, column 7)" in str(e.value), str(e.value)
