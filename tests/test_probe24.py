@@ -360,3 +360,17 @@ def test_a_stack_holding_nan_is_refused_naming_the_first_one(what):
     # was "a (C, H, W) stack must hold values in [0, 1], got nan to nan"
     assert f"{what}: a (C, H, W) stack must hold values in [0, 1]; it holds 2 NaN value(s) (the first at layer 2 " \
            f"(walkway), row 5, column 7)" in str(e.value), str(e.value)
+
+
+def test_a_query_valid_of_another_shape_is_named_as_the_argument():
+    import bevclassic as bc
+
+    m = np.zeros((len(bc.CLASSES), 400, 400), bool)
+    m[0, 190:210, :] = True
+    world = bc.MapRaster(m, bc.CLASSES, bc.MapFrame((0.0, 0.0, 200.0, 200.0), 0.5))
+    q = bc.render_query(world, bc.Pose2D(60.0, 100.0, 0.3)).to_bitmask()
+    with pytest.raises(ValueError, match=r"the validity mask \(query_valid\) is \(10, 10\), the query \(200, 200\)"):
+        bc.localize(q, m, resolution=0.5, bounds=(0, 0, 200, 200), query_valid=np.ones((10, 10), bool))
+    # was "valid mask shape (10, 10) != frame shape (200, 200)"; a list of lists is a mask too
+    r = bc.localize(q, m, resolution=0.5, bounds=(0, 0, 200, 200), query_valid=np.ones((200, 200), bool).tolist())
+    assert r.ok
