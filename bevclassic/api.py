@@ -101,8 +101,7 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, 
     layers = _layers(query, classes, "query").astype(np.float32)
     if valid is not None and np.shape(valid) != layers.shape[1:]:  # the raster's words named no argument
         raise ValueError(f"the validity mask (query_valid) is {np.shape(valid)}, the query {layers.shape[1:]}: one "
-                         "flag per query pixel "
-                         "(True where the ground was observed)")
+                         "flag per query pixel (True where the ground was observed)")
     res = 0.5 if resolution is None else resolution  # checked by the frame: float("0.5") took a string
     return BEVRaster(layers, tuple(classes), EgoFrame(layers.shape[1:], res), valid)
 

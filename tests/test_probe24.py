@@ -374,3 +374,19 @@ def test_a_query_valid_of_another_shape_is_named_as_the_argument():
     # was "valid mask shape (10, 10) != frame shape (200, 200)"; a list of lists is a mask too
     r = bc.localize(q, m, resolution=0.5, bounds=(0, 0, 200, 200), query_valid=np.ones((200, 200), bool).tolist())
     assert r.ok
+
+
+def test_localize_of_a_query_declined_before_retrieval_prints_no_none(tmp_path, capsys):
+    import cv2
+
+    d = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(d), "--samples", "1", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+    s = json.loads((d / "samples.jsonl").read_text().splitlines()[0])
+    q = cv2.imread(str(d / s["query"]), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(d / s["query"]), np.zeros_like(q))  # nothing in view: declined by the retrieval
+    capsys.readouterr()
+    assert cli_main(["localize", str(d), "--id", s["id"], "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "not localized: retrieval: query has no structure" in out
+    assert "top-1 cell none (no cell was ranked)" in out and "None" not in out, out  # was "top-1 cell None"

@@ -99,7 +99,8 @@ def run(args) -> int:
     truth_cell = (f"truth cell {b['true_cell']}" if b["true_cell"] is not None else
                   "the truth is outside the window" if b["truth"] else
                   "the sample has no true pose: no error or verdict")
-    print(f"  top-1 cell {b['cell']} ({truth_cell})")
+    # a query declined before retrieval ranked any cell printed "top-1 cell None"
+    print(f"  top-1 cell {b['cell'] if b['cell'] is not None else 'none (no cell was ranked)'} ({truth_cell})")
     if b.get("window_search"):  # where the search met and lost the truth (bevclassic.diagnosis)
         print(f"  verdict   {b['window_search']['message']}")
     if b.get("place_search"):
