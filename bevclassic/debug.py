@@ -411,7 +411,8 @@ def _write_bundle(dataset, sample, sample_id: str, localizer: Localizer, result,
     truth_text = f" (truth {true_cell})" if true_cell is not None else (" (truth outside the window)"
                                                                           if truth is not None else "")
     p_text = "no p_2m" if result.p_2m is None or not rated else f"p_2m {result.p_2m:.2f}"
-    lines = [f"{sample_id}: {verdict}; top-1 cell {result.cell}{truth_text}; {p_text}, "
+    cell = result.cell if result.cell is not None else "none"  # declined before retrieval ranked one: "None"
+    lines = [f"{sample_id}: {verdict}; top-1 cell {cell}{truth_text}; {p_text}, "
              f"{len(result.hypotheses)} hypotheses"]
     if window_verdict is not None and window_verdict["stage"] != "found":
         where = f" (place search: {place_verdict['stage']})" if place_verdict is not None else ""

@@ -390,3 +390,5 @@ def test_localize_of_a_query_declined_before_retrieval_prints_no_none(tmp_path, 
     out = capsys.readouterr().out
     assert "not localized: retrieval: query has no structure" in out
     assert "top-1 cell none (no cell was ranked)" in out and "None" not in out, out  # was "top-1 cell None"
+    title = json.loads((tmp_path / "b" / "bundle.json").read_text())["title"]  # the composite's, whole
+    assert "top-1 cell none (truth " in title[0] and "None" not in title[0], title
