@@ -83,6 +83,8 @@ def error_cdf(path: Path, scores: Sequence[SampleScore]) -> Path | None:
         x = np.concatenate([[lo], np.clip(err, lo, hi), [hi]])
         y = np.concatenate([[0.0], np.arange(1, err.size + 1) / n, [err.size / n]])
         ax.step(x, y, where="post")
+    else:  # the curve would lie on the axis, unseen: said
+        ax.text(0.5, 0.5, f"no pose among the {n} samples", transform=ax.transAxes, ha="center", va="center")
     for d in (1, 2, 5, 10):
         ax.axvline(d, color="0.8", lw=0.8, zorder=0)
     ax.set_xscale("log")
@@ -153,8 +155,8 @@ def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> P
 
 def _score_grid(cells) -> np.ndarray | None:
     """A line's ``cell_scores`` as a (rows, cols) float array (NaN where null), or None when it is not a
-    rectangle of numbers: another tool's line may use the key otherwise (a flat list, a string), which was a
-    traceback after the run had been scored."""
+    rectangle of numbers (another tool's line may use the key otherwise: a flat list, a string, which was a
+    traceback after the run had been scored) or holds no finite score."""
     if not isinstance(cells, list) or not cells or not all(isinstance(r, list) and r for r in cells):
         return None
     if len({len(r) for r in cells}) != 1:
@@ -163,7 +165,8 @@ def _score_grid(cells) -> np.ndarray | None:
         return None
     grid = np.array([[np.nan if v is None else float(v) for v in r] for r in cells], float)
     grid[~np.isfinite(grid)] = np.nan
-    return grid
+    # a query declined before retrieval scored no cell (all null): a blank grid beside a colour bar of -0.1-0.1
+    return grid if np.isfinite(grid).any() else None
 
 
 def score_heatmaps(path: Path, scores: Sequence[SampleScore], preds: Mapping[str, Prediction], *,

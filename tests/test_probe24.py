@@ -392,3 +392,31 @@ def test_localize_of_a_query_declined_before_retrieval_prints_no_none(tmp_path, 
     assert "top-1 cell none (no cell was ranked)" in out and "None" not in out, out  # was "top-1 cell None"
     title = json.loads((tmp_path / "b" / "bundle.json").read_text())["title"]  # the composite's, whole
     assert "top-1 cell none (truth " in title[0] and "None" not in title[0], title
+
+
+# --- a run in which no query was scored draws no blank score grids ---------------------------------------
+def test_a_run_of_declined_queries_draws_no_blank_score_heatmaps(tmp_path):
+    import cv2
+
+    import bevclassic as bc
+
+    d = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(d), "--samples", "2", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+    for line in (d / "samples.jsonl").read_text().splitlines():
+        q = d / json.loads(line)["query"]
+        cv2.imwrite(str(q), np.zeros_like(cv2.imread(str(q), cv2.IMREAD_UNCHANGED)))
+    run = bc.evaluate(d, tmp_path / "r")
+    assert run.metrics["splits"]["overall"]["n_ok"] == 0
+    # every line's cell_scores is all null: two empty grids beside colour bars of -0.1 to 0.1 were drawn
+    assert not (tmp_path / "r" / "score_heatmaps.png").exists()
+    assert "score_heatmaps.png" not in (tmp_path / "r" / "report.md").read_text()
+    assert (tmp_path / "r" / "error_cdf.png").exists()  # "no pose among the 2 samples": a statement, drawn
+
+
+def test_score_grid_of_finite_and_null_cells():
+    from bevclassic.plots import _score_grid
+
+    assert _score_grid([[None, None], [None, None]]) is None
+    g = _score_grid([[None, 0.5], [float("inf"), 0.25]])
+    assert g.shape == (2, 2) and np.isnan(g[0, 0]) and np.isnan(g[1, 0]) and g[1, 1] == 0.25
