@@ -420,3 +420,20 @@ def test_score_grid_of_finite_and_null_cells():
     assert _score_grid([[None, None], [None, None]]) is None
     g = _score_grid([[None, 0.5], [float("inf"), 0.25]])
     assert g.shape == (2, 2) and np.isnan(g[0, 0]) and np.isnan(g[1, 0]) and g[1, 1] == 0.25
+
+
+# --- bev says how many sweeps its points came from ----------------------------------------------------
+def test_bev_of_a_sample_with_lidar_history_says_its_sweeps(tmp_path, capsys):
+    d = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(d), "--samples", "1", "--seed", "3", "--sensors", "lidar", "--frames",
+                     "3", "--town-size", "600", "-q"]) == 0
+    sid = json.loads((d / "samples.jsonl").read_text().splitlines()[0])["id"]
+    capsys.readouterr()
+    assert cli_main(["bev", str(d), "--id", sid, "--out", str(tmp_path / "b")]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert " points of 3 sweeps, " in first, first  # the two sensors.lidar_history sweeps and its own
+    assert json.loads((tmp_path / "b" / "bev.json").read_text())["sweeps"] == 3
+    assert cli_main(["bev", str(d), "--id", sid, "--out", str(tmp_path / "b1"), "--history", "0"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert " points, " in first and "sweeps" not in first, first
+    assert json.loads((tmp_path / "b1" / "bev.json").read_text())["sweeps"] == 1

@@ -213,7 +213,10 @@ def run(args) -> int:
         remove_stale(out, earlier, files)  # e.g. an earlier sample's camera pictures beside a lidar-only BEV
     bev = result.raster
     if not args.quiet:
-        print(f"bev       {name}: {result.n_points} points, {cpu_s * 1000:.0f} ms CPU")
+        # the sweeps accumulated (a sample's sensors.lidar_history): "198695 points" of two sweeps read as one's
+        sweeps = summary["sweeps"]
+        print(f"bev       {name}: {result.n_points} points" + (f" of {sweeps} sweeps" if sweeps > 1 else "")
+              + f", {cpu_s * 1000:.0f} ms CPU")
         print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
         for c, a in summary["area_m2"].items():
             if a > 0:
@@ -253,7 +256,7 @@ def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files:
     files.append("bev_panels.png")
     res2 = bev.resolution ** 2
     summary = {
-        "source": str(args.source), "id": name, "points": result.n_points,
+        "source": str(args.source), "id": name, "points": result.n_points, "sweeps": seg.frames_fused(inputs),
         "cpu_s": round(cpu_s, 3), "valid_m2": float(bev.valid.sum() * res2),
         "area_m2": {c: float(((bev.layer(c) >= 0.5) & bev.valid).sum() * res2) for c in bev.classes},
         "marking_segments": int(len(result.markings.segments)),
