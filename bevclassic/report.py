@@ -404,14 +404,6 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     if taken:  # the preset column names the config of the lines eval localized, not of these
         notes.append(f"lines another tool wrote are scored in {', '.join(taken)}: the preset column does not name "
                      f"what wrote them")
-    built = [(name, index_build_ms(m)) for name, m, _ in runs]
-    if any(ms is not None for _, ms in built) and any(ms is None for _, ms in built):
-        # the same configuration read 397 against 161 ms a query: the first run of a dataset built its map's index
-        # (2.9 s in its first query's CPU), the next read it from the cache
-        parts = ", ".join(f"{name} ({ms:.0f} ms a query of wall time)" for name, ms in built if ms is not None)
-        notes.append(f"the CPU ms/query of {parts} includes building map indexes (once per map), the other runs' "
-                     f"does not (read from the cache): that column is not like for like (an eval into a new --out "
-                     f"reads the index now cached)")
     raw = [name for name, m, _ in runs if m.get("p_2m_uncalibrated")]
     if raw:  # their ECE and coverage describe a score the p_2m tables were not fitted for
         notes.append(f"the p_2m of {', '.join(raw)} is not calibrated (its aligner lacks the evidence the tables "

@@ -19,7 +19,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from ..report import compare_notes, compare_table, load_run, overall_cpu_only
+    from ..report import compare_notes, compare_table, index_build_ms, load_run, overall_cpu_only
 
     if args.out:  # before any work; only a table of ours is replaced (it overwrote any file:
         # a run's predictions.jsonl, a dataset's samples.jsonl)
@@ -64,6 +64,14 @@ def run(args) -> int:
     if whole:
         notes.append(f"CPU ms/query of {', '.join(whole)} is the run's overall mean, not the {args.split} split's "
                      f"(its metrics.json times the whole run only; eval it again to time each split)")
+    built = [(name, index_build_ms(m)) for name, m, _ in rows]
+    if any(ms is not None for _, ms in built) and any(ms is None for _, ms in built):
+        # the same configuration read 397 against 161 ms a query: the first run of a dataset built its map's index
+        # (2.9 s in its first query's CPU), the next read it from the cache
+        parts = ", ".join(f"{name} ({ms:.0f} ms a query of wall time)" for name, ms in built if ms is not None)
+        notes.append(f"the CPU ms/query of {parts} includes building map indexes (once per map), the other runs' "
+                     f"does not (read from the cache): that column is not like for like (an eval into a new --out "
+                     f"reads the index now cached)")
     empty = [name for name, m, _ in rows if not m["splits"][args.split]["n"]]
     if empty and args.split != "overall":  # a row of dashes read as a broken run, or as a split the run failed
         notes.append(f"the {args.split} split of {', '.join(empty)} holds no sample (the samples' context): "
