@@ -59,7 +59,7 @@ import numpy as np
 
 from ._checks import is_finite_number
 from ._io import (FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, json_loads,
-                  listing, read_jsonl)
+                  MAX_LINE_BYTES, listing, read_jsonl)
 from .dataset import Dataset, Sample, unread_classes_problem
 from .predictions import DIGEST_KEY, Prediction, PredictionWriter, read_predictions
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
@@ -429,8 +429,12 @@ def _holds_foreign_lines(path: Path) -> bool:
     """Whether a predictions file holds a line bevclassic did not write (its lines carry ``DIGEST_KEY``): a text
     scan that stops at the first such line, and reads no line as JSON, so a bad line cannot stop it."""
     key = f'"{DIGEST_KEY}"'.encode()
-    with open(path, "rb") as fh:
-        return any(line.strip() and key not in line for line in fh)
+    cap = MAX_LINE_BYTES
+    with open(path, "rb") as fh:  # lines read up to the readers' cap: a 400 MB line took 895 MB here
+        for line in iter(lambda: fh.readline(cap + 1), b""):
+            if len(line) > cap or (not line.isspace() and key not in line):  # read_jsonl then names a long one
+                return True
+    return False
 
 
 def _has_foreign_lines(out: Path) -> bool:
@@ -621,6 +625,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         finally:
             writer.close()
         wall = time.perf_counter() - t0
+        if todo:
+            for text in _unsaved_indexes(ds, [s.map for s in todo], args.retriever):
+                tell(text)
 
         preds = read_predictions(pred_path)
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
@@ -925,6 +932,25 @@ def _index_of_other_config(ds: Dataset, uses: Mapping[str, int], retriever, max_
     return out
 
 
+def _unsaved_indexes(ds: Dataset, maps: Sequence[str], retriever, max_maps: int = 20) -> list[str]:
+    """A note per map (of the first ``max_maps``) this run localized on whose index should now be in the cache
+    (a map that serves several samples) but is not: its save failed (a full disk), which each process met alone
+    and took in its stride (``built-unsaved``), so every run built it again without a word."""
+    from .mapindex import cache_dir, cache_file, index_key, one_sample_map, samples_per_map, supports_map_index
+
+    if not supports_map_index(retriever) or _unusable_index_cache(ds):  # that one was said before the run
+        return []
+    uses = samples_per_map(ds.samples)
+    folder = cache_dir(ds.root)
+    out = []
+    for m in [m for m in dict.fromkeys(maps) if not one_sample_map(uses, m)][:max_maps]:
+        png = ds.path(m)
+        if png.is_file() and not cache_file(folder, m, index_key(png, ds.classes, retriever)).is_file():
+            out.append(f"map index of {m}: built, but not saved in {folder} (a full disk? `bevclassic index` "
+                       f"says why): the next run builds it again")
+    return out
+
+
 def _unusable_index_cache(ds: Dataset) -> str:
     """Why the map index cache folder cannot be written ("" when it can): BEVCLASSIC_INDEX_CACHE
     naming a file, a read-only dataset folder."""
@@ -1208,5 +1234,10 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
         rows.append(("misses lost by", ", ".join(parts)))
     t = metrics.get("timing") or {}
     if t.get("mean_cpu_ms") is not None:
-        rows.append(("CPU per query", f"{t['mean_cpu_ms']:.0f} ms"))
+        from .report import index_build_ms
+
+        index = index_build_ms(metrics)
+        rows.append(("CPU per query", f"{t['mean_cpu_ms']:.0f} ms" + (
+            f" (with building map indexes, once per map: {index:.0f} ms a query of wall time)" if index is not None
+            else "")))
     return rows

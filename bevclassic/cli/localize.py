@@ -67,7 +67,8 @@ def run(args) -> int:
             print(f"bevclassic localize: note: {why}", file=sys.stderr)
         return 0
     print(f"{args.sample_id}: {verdict}")
-    print(f"  {decision}    {p_text}" + (f" (threshold accept_p_2m {b['accept_p_2m']:.2f})" if decided else ""))
+    # the value in the column of the lines below ("pose      x=..."): UNRATED, a letter longer, pushed it one right
+    print(f"  {decision:<10}{p_text}" + (f" (threshold accept_p_2m {b['accept_p_2m']:.2f})" if decided else ""))
     if why:
         print(f"  note      {why}")
     if b["pose"]:
@@ -98,7 +99,8 @@ def run(args) -> int:
     truth_cell = (f"truth cell {b['true_cell']}" if b["true_cell"] is not None else
                   "the truth is outside the window" if b["truth"] else
                   "the sample has no true pose: no error or verdict")
-    print(f"  top-1 cell {b['cell']} ({truth_cell})")
+    # a query declined before retrieval ranked any cell printed "top-1 cell None"
+    print(f"  top-1 cell {b['cell'] if b['cell'] is not None else 'none (no cell was ranked)'} ({truth_cell})")
     if b.get("window_search"):  # where the search met and lost the truth (bevclassic.diagnosis)
         print(f"  verdict   {b['window_search']['message']}")
     if b.get("place_search"):

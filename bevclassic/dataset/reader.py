@@ -9,14 +9,14 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from .._io import WRITE_LOCK, check_not_empty, load_json, not_a_file, read_jsonl
+from .._io import SMALL_JSON_BYTES, WRITE_LOCK, check_not_empty, load_json, not_a_file, read_jsonl
 from ..errors import DatasetError, InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
 from ..raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
                       read_bitmask_png)
-from .model import (_DEFAULT_HEADER, FORMAT_NAME, FORMAT_VERSION, PARTIAL_SAMPLES, DatasetHeader, Sample, _bounds,
-                    _num, sample_paths)
+from .model import (_DEFAULT_HEADER, FORMAT_NAME, FORMAT_VERSION, PARTIAL_SAMPLES, DatasetHeader, Sample,
+                    read_georeference, sample_paths)
 
 __all__ = ["Dataset", "UnknownSampleError", "png_header", "unread_classes_problem", "PREFLIGHT_MAP_PX"]
 
@@ -34,8 +34,14 @@ def png_header(path: Path) -> tuple[int, int, int, int]:
     return ihdr
 
 
+#: why a dataset.json is no bigger than a few hundred bytes
+_HEADER_TOO_BIG = ("a dataset header holds format, version, classes and the grid; the samples go in samples.jsonl, "
+                   "one a line")
+
+
 def _header_allows_outside(path: Path) -> bool:
-    flag = load_json(path, what="dataset header", error=DatasetError).get("allow_outside_paths", False)
+    flag = load_json(path, what="dataset header", error=DatasetError, max_bytes=SMALL_JSON_BYTES,
+                     too_big=_HEADER_TOO_BIG).get("allow_outside_paths", False)
     if not isinstance(flag, bool):
         raise DatasetError(f"must be true or false, got {flag!r}", file=path, key="allow_outside_paths")
     return flag
@@ -126,7 +132,8 @@ class Dataset:
             run = run if isinstance(run, str) else None
             raise DatasetError("not found: this folder is an eval run folder (config.json, predictions.jsonl), not "
                                "a dataset" + (f"; its dataset is {run}" if run else ""), file=path)
-        d = load_json(path, what="dataset header (every dataset needs one)", error=DatasetError)
+        d = load_json(path, what="dataset header (every dataset needs one)", error=DatasetError,
+                      max_bytes=SMALL_JSON_BYTES, too_big=_HEADER_TOO_BIG)
         if not isinstance(d, Mapping):
             raise DatasetError("must be a JSON object", file=path)
         if d.get("format") != FORMAT_NAME:
@@ -219,18 +226,7 @@ class Dataset:
             raise DatasetError(f"{not_a_file(png, 'map raster')}: {png}", **src)
         if not sidecar.is_file():
             raise DatasetError(f"{not_a_file(sidecar, 'georeference sidecar')}: {sidecar}", **src)
-        d = load_json(sidecar, what="georeference sidecar", error=DatasetError)
-        if not isinstance(d, Mapping):
-            raise DatasetError("must be a JSON object", file=sidecar)
-        for k in ("resolution_m", "bounds"):
-            if k not in d:
-                raise DatasetError("missing required key", file=sidecar, key=k)
-        res = _num(d["resolution_m"], file=sidecar, line=None, key="resolution_m", positive=True)
-        b = _bounds(d["bounds"], file=sidecar, line=None, key="bounds")
-        try:
-            frame = MapFrame(b, res)
-        except ValueError as e:
-            raise DatasetError(str(e), file=sidecar, key="bounds") from None
+        frame = read_georeference(sidecar)
         self._frames[map_rel] = frame
         return frame
 
