@@ -12,6 +12,8 @@ search (bevclassic only reads the dataset and converts pixels to metres):
   (drivable_area, walkway, carpark_area) and the marking classes (ped_crossing,
   stop_line, divider), each a 3-channel image (OpenCV's limit is 4); a group the query
   did not see is left out;
+* the query and the window are block-averaged to each level's resolution (``cv2.resize``, ``INTER_AREA``) before
+  the query is turned;
 * coarse: the whole window at 4 m/px, every 10 deg; the best 8 placements at least 20 m apart
   are re-scored at 2 m/px over +-8 m and +-10 deg, and the best one's cell is the retrieval answer;
 * fine, locally from the coarse pose: 1 m/px over +-8 m and +-10 deg (2.5 deg steps), then
@@ -55,46 +57,83 @@ COARSE_REFINE = (2.0, 8.0, 10.0, 2.5)
 FINE = ((1.0, 8.0, 10.0, 2.5), (0.5, 1.5, 1.5, 0.5))
 
 
-def _downsample(layers: np.ndarray, factor: int) -> np.ndarray:
-    """(C, H, W) -> (C, H / f, W / f) block means (H, W multiples of ``factor``)."""
+def _area_mean(layers: np.ndarray, factor: int) -> np.ndarray:
+    """(C, H, W) float32 -> block means over ``factor`` x ``factor`` pixels (H, W cut to multiples of it)."""
+    import cv2
+
+    if factor <= 1:
+        return layers
     c, h, w = layers.shape
-    return layers.reshape(c, h // factor, factor, w // factor, factor).mean(axis=(2, 4), dtype=np.float32)
+    hh, ww = h // factor, w // factor
+    out = np.empty((c, hh, ww), np.float32)
+    for k in range(c):
+        out[k] = cv2.resize(layers[k, :hh * factor, :ww * factor], (ww, hh), interpolation=cv2.INTER_AREA)
+    return out
 
 
 class _Window:
-    """The window's two class groups at one resolution, padded, as HxWx3 float32 images."""
+    """The window's two class groups at one resolution, as HxWx3 float32 images, padded with empty map beyond the
+    window's edge; ``around`` ((x, y, half-width m)) keeps only that square of it (cut to the window)."""
 
-    def __init__(self, window, res: float, pad_m: float):
+    def __init__(self, window, res: float, pad_m: float, around: tuple[float, float, float] | None = None):
         from bevclassic.geometry import MapFrame
 
         f = window.frame
-        factor = int(round(res / f.resolution))
-        lay = window.layers.astype(np.float32)
-        lay = _downsample(lay, factor) if factor > 1 else lay
-        self.pad = int(math.ceil(pad_m / res))
-        self.res = res
+        factor = max(1, int(round(res / f.resolution)))
         x0, y0, x1, y1 = f.bounds
+        rows, cols = f.shape[0] // factor, f.shape[1] // factor  # whole pixels of ``res`` from the north-west corner
+        r0, r1, c0, c1 = 0, rows, 0, cols
+        if around is not None:
+            x, y, half = around
+            c0, c1 = max(0, math.floor((x - half - x0) / res)), min(cols, math.ceil((x + half - x0) / res))
+            r0, r1 = max(0, math.floor((y1 - y - half) / res)), min(rows, math.ceil((y1 - y + half) / res))
+        lay = _area_mean(window.layers[:, r0 * factor:r1 * factor, c0 * factor:c1 * factor].astype(np.float32),
+                         factor)
+        self.pad = int(math.ceil(pad_m / res))
         p = self.pad * res
-        self.frame = MapFrame((x0 - p, y0 - p, x1 + p, y1 + p), res)
+        self.frame = MapFrame((x0 + c0 * res - p, y1 - r1 * res - p, x0 + c1 * res + p, y1 - r0 * res + p), res)
         idx = {c: i for i, c in enumerate(window.classes)}
         self.images = []
         for group in GROUPS:
             img = np.zeros((lay.shape[1] + 2 * self.pad, lay.shape[2] + 2 * self.pad, 3), np.float32)
             for k, c in enumerate(group):
                 if c in idx:
-                    img[self.pad:-self.pad or None, self.pad:-self.pad or None, k] = lay[idx[c]]
+                    img[self.pad:self.pad + lay.shape[1], self.pad:self.pad + lay.shape[2], k] = lay[idx[c]]
             self.images.append(img)
 
 
-def _template(query, yaw: float, res: float, size: int):
+class _Query:
+    """The query's block means at each resolution, made once: a thin marking warped from 0.5 m to 4 m without
+    them would show at some headings and vanish at others."""
+
+    def __init__(self, query):
+        self.query = query
+        self.classes = query.classes
+        self._at: dict[float, tuple] = {}
+
+    def at(self, res: float):
+        """(layers, valid fraction, EgoFrame) at ``res``."""
+        from bevclassic.geometry import EgoFrame
+
+        if res not in self._at:
+            q = self.query
+            factor = max(1, int(round(res / q.frame.resolution)))
+            lay = _area_mean(q.layers.astype(np.float32), factor)
+            valid = _area_mean(q.valid[None].astype(np.float32), factor)[0]
+            self._at[res] = (lay, valid, EgoFrame(lay.shape[1:], q.frame.resolution * factor))
+        return self._at[res]
+
+
+def _template(query: _Query, yaw: float, res: float, size: int):
     """The query turned to ``yaw``, north-up, ego origin at the canvas centre: two HxWx3 group images and
     their masks (None for a group with nothing observed)."""
     from bevclassic.geometry import Pose2D, pixel_transform, warp_layers
 
+    lay, valid, frame = query.at(res)
     dst = np.array([[1 / res, 0.0, size / 2], [0.0, -1 / res, size / 2], [0.0, 0.0, 1.0]])
-    m = pixel_transform(dst, Pose2D(0.0, 0.0, yaw), query.frame.pixel_from_ego())
-    lay = warp_layers(query.layers.astype(np.float32), m, (size, size))
-    valid = warp_layers(query.valid.astype(np.float32), m, (size, size)) > 0.5
+    m = pixel_transform(dst, Pose2D(0.0, 0.0, yaw), frame.pixel_from_ego())
+    lay = warp_layers(lay, m, (size, size))
+    valid = warp_layers(valid, m, (size, size)) > 0.5
     idx = {c: i for i, c in enumerate(query.classes)}
     out = []
     for group in GROUPS:
@@ -135,12 +174,21 @@ def _size(query, res: float) -> int:
 
 def refine_locally(query, window, pose):
     """The reference's fine stage from ``pose``: (Pose2D, last score)."""
+    return _refine(_Query(query), window, pose, _pad_m(query))
+
+
+def _pad_m(query) -> float:
+    return math.hypot(*query.frame.extent_m) / 2 + 2 * COARSE_RES_M
+
+
+def _refine(q: _Query, window, pose, pad_m: float):
     from bevclassic.geometry import Pose2D
 
-    pad_m = math.hypot(*query.frame.extent_m) / 2 + 2 * COARSE_RES_M
     x, y, yaw_deg, score = pose.x, pose.y, math.degrees(pose.yaw), 0.0
     for res, reach_m, span_deg, step_deg in FINE:
-        score, x, y, yaw_deg = _local(query, _Window(window, res, pad_m), res, x, y, yaw_deg, reach_m, span_deg,
+        # only the map the local search can reach: the template's half-diagonal, the reach and a pixel of play
+        around = (x, y, _size(q.query, res) * res / 2 + reach_m + 2 * res)
+        score, x, y, yaw_deg = _local(q, _Window(window, res, pad_m, around), res, x, y, yaw_deg, reach_m, span_deg,
                                       step_deg)
     return Pose2D(float(x), float(y), math.radians(yaw_deg)), score
 
@@ -149,13 +197,14 @@ def localize_reference(query, window, grid):
     """(Pose2D, cell, coarse score) of ``query`` in ``window``: the reference pipeline."""
     from bevclassic.geometry import Pose2D
 
-    pad_m = math.hypot(*query.frame.extent_m) / 2 + 2 * COARSE_RES_M
+    pad_m = _pad_m(query)
+    q = _Query(query)
     # coarse: the whole window, every heading; the best distinct placements re-scored at 2 m
     win = _Window(window, COARSE_RES_M, pad_m)
     size = _size(query, COARSE_RES_M)
     best_s, best_yaw = None, None
     for yaw_deg in np.arange(0.0, 360.0, COARSE_STEP_DEG):
-        tmpl = _template(query, math.radians(yaw_deg), COARSE_RES_M, size)
+        tmpl = _template(q, math.radians(yaw_deg), COARSE_RES_M, size)
         if all(t is None for t in tmpl):
             return None, None, 0.0
         s = _scores(win, tmpl)
@@ -167,7 +216,7 @@ def localize_reference(query, window, grid):
     x0, y0, x1, y1 = window.frame.bounds
     peaks = []
     flat = best_s.copy()
-    sep = int(math.ceil(COARSE_PEAK_SPACING_M / COARSE_RES_M))
+    sep = int(math.ceil(COARSE_PEAK_SPACING_M / COARSE_RES_M)) - 1  # the next peak at least the spacing away
     while len(peaks) < COARSE_PEAKS and np.isfinite(flat).any():
         i, j = np.unravel_index(int(np.argmax(flat)), flat.shape)
         x, y = win.frame.to_world(np.array([j + size / 2, i + size / 2]))
@@ -176,18 +225,19 @@ def localize_reference(query, window, grid):
         flat[max(i - sep, 0):i + sep + 1, max(j - sep, 0):j + sep + 1] = -np.inf
     res, reach_m, span_deg, step_deg = COARSE_REFINE
     win = _Window(window, res, pad_m)
-    found = max((_local(query, win, res, x, y, yaw, reach_m, span_deg, step_deg) for x, y, yaw in peaks),
+    found = max((_local(q, win, res, x, y, yaw, reach_m, span_deg, step_deg) for x, y, yaw in peaks),
                 key=lambda f: f[0])
     coarse_score, x, y, yaw_deg = found
+    # the retrieval's answer is the cell of the coarse pose (fast's is its aligned candidate's cell, likewise)
     cell = grid.cell_of((min(max(x, x0), x1 - 1e-6), min(max(y, y0), y1 - 1e-6)))
-    pose, _ = refine_locally(query, window, Pose2D(x, y, math.radians(yaw_deg)))
+    pose, _ = _refine(q, window, Pose2D(x, y, math.radians(yaw_deg)), pad_m)
     return pose, cell, coarse_score
 
 
-def _local(query, win: _Window, res: float, x: float, y: float, yaw_deg: float, reach_m: float, span_deg: float,
+def _local(query: _Query, win: _Window, res: float, x: float, y: float, yaw_deg: float, reach_m: float, span_deg: float,
            step_deg: float) -> tuple[float, float, float, float]:
     """(score, x, y, heading deg) of the best placement within +-reach_m and +-span_deg of (x, y, yaw_deg)."""
-    size = _size(query, res)
+    size = _size(query.query, res)
     r = int(math.ceil(reach_m / res))
     u, v = win.frame.to_pixel(np.array([x, y]))
     h, w = win.images[0].shape[:2]
@@ -232,7 +282,8 @@ def _run_reference(ds, samples) -> tuple[dict, list[float]]:
 
 def _run_fast(loc, ds, samples) -> tuple[dict, list[float], dict, list[float]]:
     """``fast``'s predictions and CPU, and those of its coarse stage followed by the reference's local
-    refinement from the top candidate's pose (CPU: the index, prepare and retrieve stages + the refinement)."""
+    refinement from the top candidate's pose (CPU: the prepare and retrieve stages + the refinement; the map
+    index's one-time build is left out, as it is timed on the wall clock)."""
     from bevclassic.predictions import Prediction
 
     preds, cpu, hyb, chyb = {}, [], {}, []
@@ -244,15 +295,16 @@ def _run_fast(loc, ds, samples) -> tuple[dict, list[float], dict, list[float]]:
         preds[s.id] = Prediction(s.id, r.cell, r.pose, score=float(r.confidence), ok=r.ok, time_s=dt,
                                  p_2m=r.p_2m)
         top = r.retrieval.candidates[0] if r.retrieval is not None and r.retrieval.candidates else None
-        coarse_s = sum(r.timings.get(k, 0.0) for k in ("index", "prepare", "retrieve"))
+        coarse_s = sum(r.timings.get(k, 0.0) for k in ("prepare", "retrieve"))
         t = time.process_time()
         if top is not None and top.pose is not None:
             window, _ = ds.load_window(s)
             pose, score = refine_locally(r.query if r.query is not None else ds.load_query(s), window, top.pose)
-            hyb[s.id] = Prediction(s.id, top.cell, pose, score=score, ok=True)
+            ok = True
         else:
-            hyb[s.id] = Prediction(s.id, None if top is None else top.cell, None, ok=False)
+            pose, score, ok = None, 0.0, False
         chyb.append(coarse_s + time.process_time() - t)
+        hyb[s.id] = Prediction(s.id, None if top is None else top.cell, pose, score=score, ok=ok, time_s=chyb[-1])
     return preds, cpu, hyb, chyb
 
 
@@ -269,9 +321,6 @@ def main(argv=None) -> int:
                     help="folder for each pipeline's predictions.jsonl per dataset")
     args = ap.parse_args(argv)
     _common.one_thread()
-    import cv2
-
-    cv2.setNumThreads(1)
     from bevclassic import metrics
     from bevclassic.dataset import Dataset
     from bevclassic.localizer import Localizer
@@ -322,7 +371,9 @@ def main(argv=None) -> int:
                     for sid in ids:
                         w.write(preds[sid])
         f, h = scored["fast"], scored["fast's coarse + reference fine"]
-        paired.append((d.name, sum(f[i] and not h[i] for i in ids), sum(h[i] and not f[i] for i in ids)))
+        # (a sample without a ground-truth pose is not scored)
+        paired.append((d.name, sum(f.get(i, False) and not h.get(i, False) for i in ids),
+                       sum(h.get(i, False) and not f.get(i, False) for i in ids)))
     from _common import Column, pct
 
     cols = ["dataset", "pipeline", "samples", Column("CPU ms (median)", fmt=".0f"), Column("CPU ms (mean)", fmt=".0f"),

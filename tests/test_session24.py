@@ -40,5 +40,57 @@ def test_reference_refines_back_to_the_truth_from_a_shifted_turned_pose(clean_se
     start = Pose2D(s.pose.x + dx, s.pose.y + dy, s.pose.yaw + math.radians(dyaw_deg))
     pose, score = ref.refine_locally(clean_set.load_query(s), window, start)
     assert pose.distance(s.pose) < 0.15  # 0.05 m here; a parabola of the wrong sign lands 0.2-0.4 m off
-    assert math.degrees(abs(pose.yaw_error(s.pose))) < 1.0
+    assert math.degrees(abs(pose.yaw_error(s.pose))) < 0.5  # the last level's step; the 1 m level ends 0.5-1 deg off
     assert score > 0.8
+
+
+def test_reference_refines_from_a_start_beyond_the_window_edge(clean_set):
+    # a start past the north-west corner: the local search's crop is cut to the window and clamped inside it
+    # (an unclamped slice there starts below 0 and wraps round)
+    ref = load_eval("reference_pipeline")
+    s = clean_set.samples[0]
+    window, _ = clean_set.load_window(s)
+    x0, _, _, y1 = window.frame.bounds
+    start = Pose2D(x0 - 3.0, y1 + 3.0, s.pose.yaw)
+    pose, score = ref.refine_locally(clean_set.load_query(s), window, start)
+    # on each axis: the two levels' reach (8 + 1.5 m), the clamp's shift inward by the 3 m overhang and its
+    # rounding, and the sub-pixel step
+    for got, began in ((pose.x, start.x), (pose.y, start.y)):
+        assert math.isfinite(got) and abs(got - began) <= 8.0 + 1.5 + 3.0 + 0.5 + 0.5
+    assert -1.0 <= score <= 1.0
+
+
+def test_reference_template_keeps_a_thin_marking_at_every_heading():
+    # a 0.5 m divider point-sampled at 4 m shows at some headings and vanishes at others; block-averaged
+    # first, it is in the template at every heading
+    import numpy as np
+
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.raster import BEVRaster
+
+    ref = load_eval("reference_pipeline")
+    classes = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
+    layers = np.zeros((6, 200, 200), np.float32)
+    layers[0, :, 80:120] = 1.0
+    layers[5, :, 103] = 1.0  # one pixel wide, 1.5 m beside the vehicle (point-sampled: gone at 4 of 36 headings)
+    q = ref._Query(BEVRaster(layers, classes, EgoFrame((200, 200), 0.5), np.ones((200, 200), bool)))
+    size = ref._size(q.query, 4.0)
+    seen = [ref._template(q, math.radians(d), 4.0, size)[1] is not None for d in range(0, 360, 10)]
+    assert all(seen)
+
+
+def _integrity_metrics(n: int, n_ok: int) -> dict:
+    it = {"n_with_p": n, "ece": 0.0, "brier": 0.0, "sure_and_wrong": 0, "with_hypotheses": 0,
+          "misses_in_hypotheses": 0, "at": {t: {"coverage": 0.0, "precision": None} for t in ("0.5", "0.9", "0.99")}}
+    return {"splits": {"overall": {"n": n, "n_ok": n_ok, "integrity": it}, "day": {}, "night": {}, "rain": {}}}
+
+
+def test_report_says_how_many_declined_samples_its_integrity_counts():
+    # an all-declined run scores ECE 0.000 (every p_2m 0, every sample wrong): the report says why
+    from bevclassic.report import _integrity_lines
+
+    text = "\n".join(_integrity_lines(_integrity_metrics(12, 0)))
+    assert "12 of 12 samples were declined" in text
+    text = "\n".join(_integrity_lines(_integrity_metrics(12, 9)))
+    assert "3 of 12 samples were declined" in text
+    assert "declined" not in "\n".join(_integrity_lines(_integrity_metrics(12, 12)))
