@@ -210,7 +210,9 @@ def test_from_map_cli_on_a_geojson(tmp_path, capsys):
 
 
 # --- Argoverse 2 -------------------------------------------------------------------------------
-def _av2_log(root):
+def _av2_log(root, n: int = 2, xyz=lambda k: np.zeros((3, 3))):
+    """A log of ``n`` sweeps 5 m apart along a 400 m road, turning 0.1 rad each (derived npz sweeps of the points
+    ``xyz(k)``); tests/test_probe24.py uses it too."""
     (root / "sensors" / "lidar").mkdir(parents=True)
     (root / "map").mkdir()
     (root / "derived").mkdir()
@@ -220,14 +222,15 @@ def _av2_log(root):
                                                             pt(1000, 1012)]}},
         "lane_segments": {}, "pedestrian_crossings": {}}).replace('"lane_segments": {}, ', ""))
     sweeps = {}
-    for k, ts in enumerate((1000, 1100)):
+    for k in range(n):
+        ts = 1000 + 100 * k
         T = np.eye(4)
         yaw = 0.1 * k
         T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
         T[:3, 3] = [1100 + 5 * k, 1006, 0]
         sweeps[str(ts)] = {"city_SE3_egovehicle": T.tolist()}
         (root / "sensors" / "lidar" / f"{ts}.feather").write_bytes(b"x")
-        np.savez(root / "derived" / f"{ts}.npz", xyz=np.zeros((3, 3), np.float32))
+        np.savez(root / "derived" / f"{ts}.npz", xyz=np.asarray(xyz(k), np.float32))
     (root / "derived" / "sweep_poses.json").write_text(json.dumps({"sweeps": sweeps}))
 
 

@@ -123,28 +123,12 @@ def test_a_gz_that_is_not_gzip_is_left_to_libosmium(tmp_path):
 
 
 # --- dataset av2 --history lists the previous sweeps as sensors.lidar_history --------------------------
-def _av2_log(root, n: int = 3):
-    """A log of ``n`` sweeps 5 m apart along a 400 m road, turning 0.1 rad each (derived npz sweeps)."""
-    (root / "sensors" / "lidar").mkdir(parents=True)
-    (root / "map").mkdir()
-    (root / "derived").mkdir()
-    pt = lambda x, y: {"x": x, "y": y, "z": 0.0}  # noqa: E731
-    (root / "map" / "log_map_archive_abc.json").write_text(json.dumps({
-        "drivable_areas": {"1": {"id": 1, "area_boundary": [pt(1000, 1000), pt(1400, 1000), pt(1400, 1012),
-                                                            pt(1000, 1012)]}},
-        "pedestrian_crossings": {}}))
-    sweeps = {}
-    for k in range(n):
-        ts = 1000 + 100 * k
-        T = np.eye(4)
-        T[:2, :2] = [[math.cos(0.1 * k), -math.sin(0.1 * k)], [math.sin(0.1 * k), math.cos(0.1 * k)]]
-        T[:3, 3] = [1100 + 5 * k, 1006, 0]
-        sweeps[str(ts)] = {"city_SE3_egovehicle": T.tolist()}
-        (root / "sensors" / "lidar" / f"{ts}.feather").write_bytes(b"x")
-        # 60 points (the reader wants 50), the first 10 (k + 1) m straight ahead of the sweep
-        xyz = np.c_[np.linspace(10.0 * (k + 1), 30.0 * (k + 1), 60), np.zeros(60), np.zeros(60)]
-        np.savez(root / "derived" / f"{ts}.npz", xyz=xyz.astype(np.float32))
-    (root / "derived" / "sweep_poses.json").write_text(json.dumps({"sweeps": sweeps}))
+def _av2_log(root):
+    """tests/test_builders.py's log with 3 sweeps of 60 points (the reader wants 50), the first 10 (k + 1) m straight
+    ahead of the sweep."""
+    from test_builders import _av2_log as log
+
+    log(root, 3, lambda k: np.c_[np.linspace(10.0 * (k + 1), 30.0 * (k + 1), 60), np.zeros(60), np.zeros(60)])
 
 
 def test_av2_history_lists_the_previous_sweeps_for_the_lidar_segmenter(tmp_path):
