@@ -1,0 +1,33 @@
+"""Kill tests for the retrieval mutants of the mut24 audit (/work/wt/mut24_findings.md): the pyramid
+retriever's index and searches, the shared peak / cell helpers, on small synthetic maps with a known answer."""
+from __future__ import annotations
+
+import numpy as np
+
+from bevclassic.geometry import MapFrame
+from bevclassic.grid import SearchGrid
+from bevclassic.raster import CLASSES, MapRaster
+
+
+def _cross_map(size_m: float = 200.0, res: float = 0.5) -> MapRaster:
+    """A road along x and one along y (20 m wide) on a ``size_m`` square map."""
+    fr = MapFrame((0.0, 0.0, size_m, size_m), res)
+    lay = np.zeros((len(CLASSES),) + fr.shape, bool)
+    lay[0, 100:140, :] = True
+    lay[0, :, 250:290] = True
+    return MapRaster(lay, CLASSES, fr)
+
+
+def test_the_coarse_map_beyond_the_raster_is_whitened_to_zero():
+    """PYR02: the coarse canvas reaches half a template past the window; where it lies outside the map
+    raster the map is unknown and its whitened channels are 0 (neither match nor mismatch). Without the
+    validity mask the local normalisation gives the unknown rim the negative of its neighbours' mean."""
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+    from bevclassic.retrieval.pyramid_index import inside_fraction
+
+    m = _cross_map()
+    idx = PyramidRetriever().prepare(m, SearchGrid(m.frame.bounds, 4))
+    outside = inside_fraction(idx.coarse_frame, m.frame.bounds) == 0
+    assert outside.sum() > 1000 and (~outside).sum() > 1000
+    assert np.abs(idx.coarse[:, outside]).max() == 0.0
+    assert np.abs(idx.coarse[:, ~outside]).max() > 1.0
