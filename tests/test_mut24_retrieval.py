@@ -31,3 +31,24 @@ def test_the_coarse_map_beyond_the_raster_is_whitened_to_zero():
     assert outside.sum() > 1000 and (~outside).sum() > 1000
     assert np.abs(idx.coarse[:, outside]).max() == 0.0
     assert np.abs(idx.coarse[:, ~outside]).max() > 1.0
+
+
+def test_a_map_index_view_leaves_the_map_beyond_the_window_unknown_to_the_coarse_level():
+    """PYR03: a window's view of a whole-map index scores the coarse level as a window of its own would:
+    the map past the window's edge is zeroed (else cells on the window's rim out-score the true cell,
+    eval/results/speed_merged.md). Here both roads run on past the window, so without the mask the rim
+    holds their whitened channels."""
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+    from bevclassic.retrieval.pyramid_index import inside_fraction
+
+    fr = MapFrame((0.0, 0.0, 400.0, 400.0), 0.5)
+    lay = np.zeros((len(CLASSES),) + fr.shape, bool)
+    lay[0, 300:340, :] = True
+    lay[0, :, 450:490] = True
+    r = PyramidRetriever()
+    grid = SearchGrid((100.0, 100.0, 300.0, 300.0), 4)
+    view = r.view(r.prepare_map(MapRaster(lay, CLASSES, fr)), grid)
+    beyond = inside_fraction(view.coarse_frame, grid.window) < 0.5
+    assert beyond.sum() > 1000
+    assert np.abs(view.coarse[:, beyond]).max() == 0.0
+    assert np.abs(view.coarse[:, ~beyond]).max() > 1.0
