@@ -52,3 +52,18 @@ def test_a_map_index_view_leaves_the_map_beyond_the_window_unknown_to_the_coarse
     assert beyond.sum() > 1000
     assert np.abs(view.coarse[:, beyond]).max() == 0.0
     assert np.abs(view.coarse[:, ~beyond]).max() > 1.0
+
+
+def test_a_window_of_exactly_place_search_min_km2_is_searched_by_place():
+    """PYR04: windows "of at least" ``place_search_min_km2`` take the place search; 200 m x 200 m is 0.04 km^2
+    exactly in floats, and a window half a metre narrower stays exhaustive."""
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    fr = MapFrame((0.0, 0.0, 400.0, 400.0), 0.5)
+    lay = np.zeros((len(CLASSES),) + fr.shape, bool)
+    lay[0, 300:340, :] = True
+    lay[0, :, 450:490] = True
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.04))
+    index = r.prepare_map(MapRaster(lay, CLASSES, fr))
+    assert r.view(index, SearchGrid((100.0, 100.0, 300.0, 300.0), 4)).places is not None
+    assert r.view(index, SearchGrid((100.0, 100.0, 299.5, 300.0), 4)).places is None
