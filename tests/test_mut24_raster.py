@@ -22,3 +22,19 @@ def test_a_layer_exactly_at_the_threshold_is_set_in_the_bitmask():
     want[0, 0] = 1
     np.testing.assert_array_equal(bits, want)
     assert BEVRaster(layers, ("a", "b"), EgoFrame((4, 4), 1.0)).to_bitmask(0.49)[0, 1] == 1
+
+
+def test_a_resampled_query_pixel_is_valid_when_mostly_observed():
+    """RAS10: 0.5 m -> 1 m, the observed part a 5 x 5 block in the corner. Whole coarse pixels inside are
+    valid, the one pixel a quarter observed is not, and with the mask inverted the pixel three quarters
+    observed is. (Half-observed pixels are left out: they come out invalid, where the docstring says
+    "a half-covered pixel is valid"; see the findings.)"""
+    v = np.zeros((8, 8), bool)
+    v[:5, :5] = True
+    frame = EgoFrame((8, 8), 0.5)
+    lay = np.zeros((1, 8, 8), np.float32)
+    quarter = BEVRaster(lay, ("a",), frame, v).resampled(1.0).valid
+    three_quarters = BEVRaster(lay, ("a",), frame, ~v).resampled(1.0).valid
+    assert quarter.shape == (4, 4)
+    assert quarter[:2, :2].all() and not quarter[2, 2] and not quarter[3:, :].any() and not quarter[:, 3:].any()
+    assert three_quarters[2, 2] and three_quarters[3, :].all() and not three_quarters[:2, :2].any()
