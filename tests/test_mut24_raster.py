@@ -38,3 +38,17 @@ def test_a_resampled_query_pixel_is_valid_when_mostly_observed():
     assert quarter.shape == (4, 4)
     assert quarter[:2, :2].all() and not quarter[2, 2] and not quarter[3:, :].any() and not quarter[:, 3:].any()
     assert three_quarters[2, 2] and three_quarters[3, :].all() and not three_quarters[:2, :2].any()
+
+
+def test_a_disc_is_drawn_at_its_radius_in_metres():
+    """RAS11: ``fill_disc`` of 5 m at 0.5 m/px is a disc of 10 px radius round the point's pixel (the synthetic
+    town's roundabouts and the lidar stand-ins): about pi r^2 = 314 px, none farther than r + 1 px."""
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import fill_disc
+
+    frame = MapFrame((0.0, 0.0, 20.0, 20.0), 0.5)
+    img = np.zeros(frame.shape, np.uint8)
+    fill_disc(img, frame, (10.0, 10.0), 5.0)
+    rows, cols = np.nonzero(img)
+    assert abs(len(rows) - np.pi * 10 ** 2) < 40
+    assert np.hypot(rows + 0.5 - 20, cols + 0.5 - 20).max() <= 11.0

@@ -3,6 +3,7 @@ retriever's index and searches, the shared peak / cell helpers, on small synthet
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from bevclassic.geometry import MapFrame
 from bevclassic.grid import SearchGrid
@@ -67,3 +68,42 @@ def test_a_window_of_exactly_place_search_min_km2_is_searched_by_place():
     index = r.prepare_map(MapRaster(lay, CLASSES, fr))
     assert r.view(index, SearchGrid((100.0, 100.0, 300.0, 300.0), 4)).places is not None
     assert r.view(index, SearchGrid((100.0, 100.0, 299.5, 300.0), 4)).places is None
+
+
+def test_a_fine_patch_past_the_map_edge_ignores_what_the_query_shows_beyond_it():
+    """PYR11: a fine-level patch that reaches past the map raster is scored by the map-masked NCC, so the
+    query's pixels over unknown map neither match nor mismatch: two queries alike over the map and opposite
+    more than 12 m past its east edge (beyond the edge softening's reach) score the same at the true pose.
+    Scored as if the map were known everywhere (0 = no road), the inverted query scored 0.45 against 0.73."""
+    from bevclassic.raster import BEVRaster, render_query
+    from bevclassic.retrieval import _features as F
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+    from bevclassic.synth import make_town
+
+    from conftest import junction_window
+
+    town = make_town(41, size_m=600.0)
+    p, _, grid = junction_window()
+    crop = tuple(round(v * 2) / 2 for v in (p.x + 30 - 400, grid.window[1], p.x + 30, grid.window[3]))
+    q1 = render_query(town.map, p)
+    world = p.transform(q1.frame.pixel_centers_ego().reshape(-1, 2)).reshape(q1.frame.shape + (2,))
+    far = world[..., 0] > crop[2] + 12.0
+    assert far.sum() > 1000
+    lay = q1.layers.copy()
+    lay[:, far] = 1.0 - lay[:, far]
+    q2 = BEVRaster(lay, q1.classes, q1.frame, q1.valid)
+    r = PyramidRetriever()
+    cfg = r.config
+    index = r.prepare(town.map.crop(crop), SearchGrid(crop, 8))
+    pf = index.positions("fine")
+    support = r._support(q1)
+    weights = np.array([s.weight for s in r.specs])
+    scores = []
+    for q in (q1, q2):
+        (qf,) = F.query_pyramid(q, r.specs, edge_sigma_m=cfg.edge_sigma_m, resolutions=[cfg.fine_resolution])
+        (hyp,) = r._local_search(qf, index.fine, pf, [pf.index_of(p.xy)], [p.yaw], weights,
+                                 np.ones(len(r.specs), bool), support, resolution=cfg.fine_resolution,
+                                 search_m=0.0, span_deg=0.0, step_deg=cfg.fine_step_deg)
+        scores.append(hyp[0])
+    assert scores[0] > 0.5
+    assert scores[1] == pytest.approx(scores[0], abs=1e-5)
