@@ -19,3 +19,33 @@ def test_an_open_upper_bound_refuses_the_bound_itself():
     with pytest.raises(ConfigError, match=r"fine_min_coarse_ratio: 1\.0 is out of range \(allowed: in \[0, 1\)\)"):
         PyramidRetriever.Config(fine_min_coarse_ratio=1.0)
     assert PyramidRetriever.Config(fine_min_coarse_ratio=0.99).fine_min_coarse_ratio == 0.99
+
+
+def test_an_option_named_ratio_without_a_declared_range_is_a_unit_fraction():
+    """CFG06: the name rules range the fields that declare none (a plugin's config too): ``ratio`` is in
+    [0, 1]. No built-in stage has such a field today, so only a config of its own tells."""
+    from dataclasses import dataclass
+
+    from bevclassic.config import check_options
+
+    @dataclass
+    class Opts:
+        ratio: float = 0.5
+
+    check_options(Opts(1.0), "o")
+    for bad in (1.5, -0.1):
+        with pytest.raises(ConfigError, match=r"o\.ratio: .* is out of range \(allowed: in \[0, 1\]\)"):
+            check_options(Opts(bad), "o")
+
+
+def test_a_negative_channel_weight_is_refused_not_dropped():
+    """FT01: a channel weight below 0 is an error naming the channel (weight 0 drops a channel on purpose;
+    -0.5 silently dropping it hid a typo'd sign)."""
+    from bevclassic.retrieval._features import parse_channels
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    assert [s.name for s in parse_channels({"drivable_area": 1.0, "walkway": 0.0})] == ["drivable_area"]
+    with pytest.raises(ConfigError, match=r"channels\.walkway: weight must be a finite number >= 0, got -0\.5"):
+        parse_channels({"drivable_area": 1.0, "walkway": -0.5})
+    with pytest.raises(ConfigError, match="walkway"):
+        PyramidRetriever.Config(channels={"drivable_area": 1.0, "walkway": -0.5})
