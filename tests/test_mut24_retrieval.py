@@ -107,3 +107,50 @@ def test_a_fine_patch_past_the_map_edge_ignores_what_the_query_shows_beyond_it()
         scores.append(hyp[0])
     assert scores[0] > 0.5
     assert scores[1] == pytest.approx(scores[0], abs=1e-5)
+
+
+def _paraboloid(t: int, di: float, dj: float, dk: float) -> np.ndarray:
+    """(1 centre, 3 headings, 2t + 1, 2t + 1) scores of a paraboloid whose peak is (di, dj) positions and dk
+    heading steps off the centre: the parabola fit recovers such a peak exactly."""
+    a = np.arange(-t, t + 1)
+    k = np.arange(-1, 2)
+    s = (1.0 - 0.1 * (a[:, None] - di) ** 2 - 0.1 * (a[None, :] - dj) ** 2)[None, None]
+    return (s - 0.05 * ((k - dk) ** 2)[None, :, None, None]).astype(np.float32)
+
+
+def test_a_local_search_peak_is_placed_sub_pixel_and_sub_step_where_the_scores_put_it():
+    """PYR12-PYR14, COM05: the refine's sub-pixel peak of a paraboloid 0.3 rows south and 0.2 columns west of
+    its centre and a quarter heading step on: 2 m positions from (0, 100), so x = 30 * 2 - 0.4 and
+    y = 100 - 20.3 * 2, heading 1 rad + 0.25 x 2.5 deg. A flipped sub-pixel sign is 0.8 m off."""
+    import math
+
+    from bevclassic.retrieval import _common as C
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    pos = C.Positions.of(SearchGrid((0.0, 0.0, 100.0, 100.0), 4), 2.0)
+    offs = np.radians([-2.5, 0.0, 2.5])
+    (got,) = PyramidRetriever._local_peaks(_paraboloid(2, 0.3, -0.2, 0.25), pos, [(20, 30)], [1.0], offs, 2,
+                                           math.radians(2.5))
+    score, cell, x, y, yaw = got
+    assert (x, y) == pytest.approx((59.6, 59.4), abs=1e-5)
+    assert yaw == pytest.approx(1.0 + math.radians(0.25 * 2.5), abs=1e-7)
+    assert cell == (1, 2) and score == pytest.approx(1.0 - 0.1 * (0.09 + 0.04) - 0.05 * 0.0625, abs=0.02)
+    # the peak on the edge of the offsets: no parabola there (its far neighbour is not sampled)
+    (edge,) = PyramidRetriever._local_peaks(_paraboloid(2, -2.0, 0.0, 0.0), pos, [(20, 30)], [0.0], offs, 2,
+                                            math.radians(2.5))
+    assert edge[2:4] == pytest.approx((60.0, 100.0 - 18 * 2.0), abs=1e-6)
+
+
+def test_a_local_search_never_places_the_ego_past_the_window():
+    """PYR15: offsets past the last position row score -inf: with the paraboloid's peak one row past the
+    window's south edge (row 51 of 51 rows), the answer is the best position inside, on row 50 (y = 0)."""
+    import math
+
+    from bevclassic.retrieval import _common as C
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    pos = C.Positions.of(SearchGrid((0.0, 0.0, 100.0, 100.0), 4), 2.0)
+    assert pos.shape == (51, 51)
+    (got,) = PyramidRetriever._local_peaks(_paraboloid(2, 1.0, 0.0, 0.0), pos, [(50, 30)], [0.0],
+                                           np.radians([-2.5, 0.0, 2.5]), 2, math.radians(2.5))
+    assert got[3] >= 0.0 and got[1] == (3, 2)
