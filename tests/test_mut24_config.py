@@ -49,3 +49,13 @@ def test_a_negative_channel_weight_is_refused_not_dropped():
         parse_channels({"drivable_area": 1.0, "walkway": -0.5})
     with pytest.raises(ConfigError, match="walkway"):
         PyramidRetriever.Config(channels={"drivable_area": 1.0, "walkway": -0.5})
+
+
+def test_an_integer_option_without_a_rule_or_range_is_at_least_zero():
+    """CFG07: an int field no name rule covers falls back to >= 0 (floats to any finite number):
+    ``fine_wide_pairs`` -1 is refused, 0 (off) accepted."""
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    assert PyramidRetriever.Config(fine_wide_pairs=0).fine_wide_pairs == 0
+    with pytest.raises(ConfigError, match=r"fine_wide_pairs: -1 is out of range \(allowed: in \[0, inf\)\)"):
+        PyramidRetriever.Config(fine_wide_pairs=-1)

@@ -154,3 +154,17 @@ def test_a_local_search_never_places_the_ego_past_the_window():
     (got,) = PyramidRetriever._local_peaks(_paraboloid(2, 1.0, 0.0, 0.0), pos, [(50, 30)], [0.0],
                                            np.radians([-2.5, 0.0, 2.5]), 2, math.radians(2.5))
     assert got[3] >= 0.0 and got[1] == (3, 2)
+
+
+def test_a_half_probability_area_has_a_boundary_in_the_edge_channel():
+    """FT02: a class layer is "there" from 0.5 on (the dataset writer's rule), so a camera BEV's 0.5 block
+    has its boundary band in an ``edge:`` channel: the 3 x 3 dilation minus erosion, two pixels wide."""
+    from bevclassic.retrieval._features import _soft_edge
+
+    a = np.zeros((12, 12), np.float32)
+    a[3:9, 3:9] = 0.5
+    band = _soft_edge(a, None, 0.0)
+    want = np.zeros((12, 12), np.float32)
+    want[2:10, 2:10] = 1.0
+    want[4:8, 4:8] = 0.0
+    np.testing.assert_array_equal(band, want)
