@@ -168,3 +168,17 @@ def test_a_half_probability_area_has_a_boundary_in_the_edge_channel():
     want[2:10, 2:10] = 1.0
     want[4:8, 4:8] = 0.0
     np.testing.assert_array_equal(band, want)
+
+
+def test_the_edge_of_the_observed_area_is_no_class_boundary():
+    """FT03: a road filling the observed part of a query (unknown pixels carry 0 evidence) has no boundary
+    where the observation ends: the band is kept only a pixel inside the valid area (its erosion)."""
+    from bevclassic.retrieval._features import _soft_edge
+
+    valid = np.zeros((12, 12), bool)
+    valid[:, :8] = True
+    a = valid.astype(np.float32)
+    assert _soft_edge(a, None, 0.0)[:, 7].all()  # without the mask the cut is a boundary
+    np.testing.assert_array_equal(_soft_edge(a, valid, 0.0), np.zeros((12, 12), np.float32))
+    a[:, 2] = 0.0  # a real boundary inside the observed area stays
+    assert _soft_edge(a, valid, 0.0)[:, 1:4].all()
