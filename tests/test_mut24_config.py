@@ -59,3 +59,13 @@ def test_an_integer_option_without_a_rule_or_range_is_at_least_zero():
     assert PyramidRetriever.Config(fine_wide_pairs=0).fine_wide_pairs == 0
     with pytest.raises(ConfigError, match=r"fine_wide_pairs: -1 is out of range \(allowed: in \[0, inf\)\)"):
         PyramidRetriever.Config(fine_wide_pairs=-1)
+
+
+def test_a_config_built_directly_refuses_a_choice_it_does_not_offer():
+    """CFG10: ``check_options`` checks ``Literal`` fields of a config built in Python (not only through
+    ``from_mapping``): a feature aligner's ``model="affine"`` is no transform it fits."""
+    from bevclassic.alignment.features import OrbAligner
+
+    assert OrbAligner.Config(model="homography").model == "homography"
+    with pytest.raises(ConfigError, match=r"aligner\[features\]\.model: 'affine' is not one of 'rigid', 'homography'"):
+        OrbAligner.Config(model="affine")

@@ -52,3 +52,17 @@ def test_a_disc_is_drawn_at_its_radius_in_metres():
     rows, cols = np.nonzero(img)
     assert abs(len(rows) - np.pi * 10 ** 2) < 40
     assert np.hypot(rows + 0.5 - 20, cols + 0.5 - 20).max() <= 11.0
+
+
+def test_an_empty_raster_is_refused_by_the_size_check():
+    """RAS15: no allocation of 0 pixels along an edge passes the size check (an empty map window, a 0 px
+    query): an InputError naming what it was."""
+    import pytest
+
+    from bevclassic.errors import InputError
+    from bevclassic.raster import check_raster_size
+
+    assert check_raster_size((1, 10), 2, 3.0) == 60
+    for shape in ((0, 10), (10, 0)):
+        with pytest.raises(InputError, match=r"map window: empty raster \((0 x 10|10 x 0) px\)"):
+            check_raster_size(shape, 2, 3.0, what="map window")

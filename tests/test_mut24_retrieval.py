@@ -182,3 +182,27 @@ def test_the_edge_of_the_observed_area_is_no_class_boundary():
     np.testing.assert_array_equal(_soft_edge(a, valid, 0.0), np.zeros((12, 12), np.float32))
     a[:, 2] = 0.0  # a real boundary inside the observed area stays
     assert _soft_edge(a, valid, 0.0)[:, 1:4].all()
+
+
+def test_a_template_is_the_smallest_even_square_holding_the_disc():
+    """FT05: 50 m at 2 m/px is 50 px, at 4 m/px 26 px (12.5 px rounded up, doubled); a template larger than
+    that only costs (every canvas's pad is half of it)."""
+    from bevclassic.retrieval._features import template_size
+
+    assert [template_size(r, 50.0) for r in (1.0, 2.0, 4.0, 3.0)] == [100, 50, 26, 34]
+
+
+def test_a_cell_never_refined_scores_below_every_refined_cell():
+    """PYR16: cells without a refined hypothesis get their coarse score mapped onto the fine scale by the
+    line through the refined cells, kept below the lowest refined score: here the line maps coarse 2.0 to
+    2.1, above both refined cells, and the cell must stay just below 0.3 (they ranked lower)."""
+    import math
+
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    coarse = np.array([[1.0, 0.5], [2.0, -np.inf]])
+    hyps = [(0.9, (0, 0), 10.0, 10.0, 0.0), (0.3, (0, 1), 60.0, 10.0, 0.0)]
+    cells, entries = PyramidRetriever()._cells(hyps, coarse, math.radians(30.0), coarse_scale=True)
+    assert cells[0, 0] == 0.9 and cells[0, 1] == 0.3
+    assert cells[1, 0] == pytest.approx(0.3 - 1e-6, abs=1e-9) and cells[1, 1] == -np.inf
+    assert [e[0] for e in entries] == [(0, 0), (0, 1)]
