@@ -69,3 +69,17 @@ def test_a_config_built_directly_refuses_a_choice_it_does_not_offer():
     assert OrbAligner.Config(model="homography").model == "homography"
     with pytest.raises(ConfigError, match=r"aligner\[features\]\.model: 'affine' is not one of 'rigid', 'homography'"):
         OrbAligner.Config(model="affine")
+
+
+def test_a_boolean_option_reads_text_true_and_false_spellings():
+    """CFG12: a config file's ``"1"`` / ``"yes"`` / ``"true"`` is True and ``"0"`` / ``"no"`` / ``"false"``
+    False (any case); other text is refused naming the key."""
+    from bevclassic.config import from_mapping
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    def read(v):
+        return from_mapping(PyramidRetriever.Config, {"coarse_subpixel": v}, where="r").coarse_subpixel
+
+    assert [read(v) for v in ("1", "yes", "TRUE", "0", "no", "False", True, False)] == [True] * 3 + [False] * 3 + [True, False]
+    with pytest.raises(ConfigError, match=r"r\.coarse_subpixel: expected true/false, got 'on'"):
+        read("on")

@@ -66,3 +66,17 @@ def test_an_empty_raster_is_refused_by_the_size_check():
     for shape in ((0, 10), (10, 0)):
         with pytest.raises(InputError, match=r"map window: empty raster \((0 x 10|10 x 0) px\)"):
             check_raster_size(shape, 2, 3.0, what="map window")
+
+
+def test_a_raster_with_a_class_named_twice_is_refused():
+    """RAS16: ``layer("a")`` would read the first of two layers named alike, and ``with_classes`` drop the
+    second: refused when built."""
+    import pytest
+
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import MapRaster
+
+    with pytest.raises(ValueError, match="duplicate class names"):
+        BEVRaster(np.zeros((2, 4, 4), np.float32), ("a", "a"), EgoFrame((4, 4), 1.0))
+    with pytest.raises(ValueError, match="duplicate class names"):
+        MapRaster(np.zeros((2, 4, 4), bool), ("a", "a"), MapFrame((0.0, 0.0, 4.0, 4.0), 1.0))

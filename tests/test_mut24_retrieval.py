@@ -206,3 +206,52 @@ def test_a_cell_never_refined_scores_below_every_refined_cell():
     assert cells[0, 0] == 0.9 and cells[0, 1] == 0.3
     assert cells[1, 0] == pytest.approx(0.3 - 1e-6, abs=1e-9) and cells[1, 1] == -np.inf
     assert [e[0] for e in entries] == [(0, 0), (0, 1)]
+
+
+def test_a_map_canvas_snaps_its_origin_to_the_nearest_map_pixel():
+    """FT07: a window corner 0.2 m east of a 0.5 m map pixel edge starts its canvas on that edge (100.0, the
+    nearest), not the next one (100.5): the canvas's pixels are whole map pixels, the nearest ones."""
+    from bevclassic.retrieval._features import map_canvas, parse_channels
+
+    m = _cross_map()
+    c = map_canvas(m, (100.2, 50.2, 150.2, 100.2), parse_channels({"drivable_area": 1.0}), resolution=2.0, pad=0,
+                   edge_sigma_m=0.0)
+    assert c.frame.bounds == pytest.approx((100.0, 50.0, 150.0, 100.0))
+    assert c.channels.shape == (1, 25, 25) and c.valid.min() == 1.0
+
+
+def test_the_rerank_moves_the_other_places_by_the_finalists_change():
+    """PYR17: after the re-rank the finalist takes its final score (0.9, up 0.1 from the fine 0.8) and every
+    other refined place moves by that same change (0.7 -> 0.8, 0.5 -> 0.6), kept below the finalist; moved
+    the other way the runner-up would lose 0.2 and the margin grow."""
+    import math
+
+    from bevclassic.retrieval import _common as C
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    grid = SearchGrid((0.0, 0.0, 100.0, 100.0), 4)
+    pos = C.Positions.of(grid, 1.0)
+
+    class _Index:
+        final = None
+
+        @staticmethod
+        def positions(level):
+            return pos
+
+    class _R(PyramidRetriever):
+        def _search_hypotheses(self, q, canvas, p, centres, yaws, reaches, *a, **k):
+            assert len(centres) == 1
+            return [(0.9, (0, 0), 12.0, 88.0, 0.0)]
+
+    r = _R()
+    sep = math.radians(30.0)
+    fine = [(0.8, (0, 0), 12.0, 88.0, 0.0), (0.7, (2, 2), 62.0, 38.0, 0.0), (0.5, (3, 0), 12.0, 12.0, 0.0)]
+    coarse = np.full(grid.shape, 0.1)
+    cells, entries = r._cells(fine, coarse, sep, coarse_scale=True)
+    cells, entries, finals = r._rerank(None, object(), _Index(), fine, cells, entries, coarse, None, None, None,
+                                       sep, places=1)
+    assert finals == [(0.9, (0, 0), 12.0, 88.0, 0.0)]
+    assert cells[0, 0] == pytest.approx(0.9) and cells[2, 2] == pytest.approx(0.8)
+    assert cells[3, 0] == pytest.approx(0.6)
+    assert C.margin_of(cells, (0, 0)) == pytest.approx(0.1 / 0.9)
