@@ -83,3 +83,20 @@ def test_a_boolean_option_reads_text_true_and_false_spellings():
     assert [read(v) for v in ("1", "yes", "TRUE", "0", "no", "False", True, False)] == [True] * 3 + [False] * 3 + [True, False]
     with pytest.raises(ConfigError, match=r"r\.coarse_subpixel: expected true/false, got 'on'"):
         read("on")
+
+
+def test_a_fixed_length_option_refuses_a_value_too_many():
+    """CFG14: a ``tuple[float, float]`` option (the fusion evidence pairs) given three values is an error, not
+    cut to two (zip stops at the shorter)."""
+    from dataclasses import dataclass
+
+    from bevclassic.config import from_mapping
+
+    @dataclass
+    class Opts:
+        pair: tuple[float, float] = (0.0, 0.0)
+
+    assert from_mapping(Opts, {"pair": [1, 2]}).pair == (1.0, 2.0)
+    for bad in ([1, 2, 3], [1]):
+        with pytest.raises(ConfigError, match=rf"o\.pair: expected 2 values, got {len(bad)}"):
+            from_mapping(Opts, {"pair": bad}, where="o")

@@ -80,3 +80,22 @@ def test_a_raster_with_a_class_named_twice_is_refused():
         BEVRaster(np.zeros((2, 4, 4), np.float32), ("a", "a"), EgoFrame((4, 4), 1.0))
     with pytest.raises(ValueError, match="duplicate class names"):
         MapRaster(np.zeros((2, 4, 4), bool), ("a", "a"), MapFrame((0.0, 0.0, 4.0, 4.0), 1.0))
+
+
+def test_a_truncated_bitmask_png_is_named_as_cut_short(tmp_path):
+    """RAS18: a PNG cut short (a copy interrupted) is refused before the decoder, which printed "libpng error"
+    and then failed as "not a PNG?"."""
+    import pytest
+
+    from bevclassic.errors import InputError
+    from bevclassic.raster import read_bitmask_png, write_bitmask_png
+
+    layers = np.zeros((2, 64, 64), bool)
+    layers[0, ::3] = True
+    layers[1, :, ::5] = True
+    p = tmp_path / "m.png"
+    write_bitmask_png(p, layers)
+    np.testing.assert_array_equal(read_bitmask_png(p, 2), layers)
+    p.write_bytes(p.read_bytes()[:-20])
+    with pytest.raises(InputError, match="without its IEND chunk: a truncated file"):
+        read_bitmask_png(p, 2)

@@ -255,3 +255,16 @@ def test_the_rerank_moves_the_other_places_by_the_finalists_change():
     assert cells[0, 0] == pytest.approx(0.9) and cells[2, 2] == pytest.approx(0.8)
     assert cells[3, 0] == pytest.approx(0.6)
     assert C.margin_of(cells, (0, 0)) == pytest.approx(0.1 / 0.9)
+
+
+def test_a_map_canvas_marks_the_columns_past_the_map_unknown():
+    """FT08: a canvas reaching 20 m past the map's east edge holds validity 0 there (and no channel), 1 over
+    the map."""
+    from bevclassic.retrieval._features import map_canvas, parse_channels
+
+    m = _cross_map()
+    c = map_canvas(m, (150.0, 120.0, 220.0, 170.0), parse_channels({"drivable_area": 1.0}), resolution=2.0, pad=0,
+                   edge_sigma_m=0.0)
+    assert c.frame.bounds == pytest.approx((150.0, 120.0, 220.0, 170.0))
+    assert c.valid[:, :25].min() == 1.0 and c.valid[:, 25:].max() == 0.0
+    assert c.channels[:, :, 25:].max() == 0.0 and c.channels[:, :, :25].max() == 1.0
