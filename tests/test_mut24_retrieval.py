@@ -221,7 +221,7 @@ def test_a_map_canvas_snaps_its_origin_to_the_nearest_map_pixel():
 
 
 def test_the_rerank_moves_the_other_places_by_the_finalists_change():
-    """PYR17: after the re-rank the finalist takes its final score (0.9, up 0.1 from the fine 0.8) and every
+    """PYR17, PYR18: after the re-rank the finalist takes its final score (0.9, up 0.1 from the fine 0.8) and every
     other refined place moves by that same change (0.7 -> 0.8, 0.5 -> 0.6), kept below the finalist; moved
     the other way the runner-up would lose 0.2 and the margin grow."""
     import math
@@ -241,8 +241,7 @@ def test_the_rerank_moves_the_other_places_by_the_finalists_change():
 
     class _R(PyramidRetriever):
         def _search_hypotheses(self, q, canvas, p, centres, yaws, reaches, *a, **k):
-            assert len(centres) == 1
-            return [(0.9, (0, 0), 12.0, 88.0, 0.0)]
+            return [(0.9, (0, 0), 12.0, 88.0, 0.0), (0.6, (2, 2), 62.0, 38.0, 0.0)][:len(centres)]
 
     r = _R()
     sep = math.radians(30.0)
@@ -255,6 +254,14 @@ def test_the_rerank_moves_the_other_places_by_the_finalists_change():
     assert cells[0, 0] == pytest.approx(0.9) and cells[2, 2] == pytest.approx(0.8)
     assert cells[3, 0] == pytest.approx(0.6)
     assert C.margin_of(cells, (0, 0)) == pytest.approx(0.1 / 0.9)
+    # PYR18: two finalists (0.8 -> 0.9, 0.75 -> 0.6: median change -0.025); the third place, 0.7 - 0.025,
+    # stays below the lower finalist, 0.6
+    fine = [(0.8, (0, 0), 12.0, 88.0, 0.0), (0.75, (2, 2), 62.0, 38.0, 0.0), (0.7, (3, 0), 12.0, 12.0, 0.0)]
+    cells, entries = r._cells(fine, coarse, sep, coarse_scale=True)
+    cells, entries, finals = r._rerank(None, object(), _Index(), fine, cells, entries, coarse, None, None, None,
+                                       sep, places=2)
+    assert len(finals) == 2 and cells[0, 0] == pytest.approx(0.9) and cells[2, 2] == pytest.approx(0.6)
+    assert cells[3, 0] == pytest.approx(0.6 - 1e-6, abs=1e-9)
 
 
 def test_a_map_canvas_marks_the_columns_past_the_map_unknown():
