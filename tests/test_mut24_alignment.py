@@ -22,3 +22,130 @@ def test_the_search_block_is_clipped_to_the_window_on_every_side():
     grid = SearchGrid((0.0, 0.0, 101.0, 101.0), 4)
     assert search_region(window, grid, Candidate((0, 3), 1.0)).block == (50.5, 50.5, 100.0, 100.0)
     assert search_region(window, grid, Candidate((3, 0), 1.0)).block == (2.0, 2.0, 50.5, 50.5)
+
+
+def test_heading_seeds_a_full_turn_apart_are_one_seed():
+    """ALS04: a candidate's alternative heading 359.9 deg is its pose's 0.0 (within 1 deg, across the wrap):
+    searched once. 90 deg is a seed of its own."""
+    from bevclassic.alignment._search import seed_headings
+    from bevclassic.geometry import Pose2D
+
+    c = Candidate((0, 0), 1.0, pose=Pose2D(0.0, 0.0, 0.0),
+                  headings=((math.radians(359.9), 0.9), (math.radians(90.0), 0.8), (0.001, 0.7)))
+    assert seed_headings(c) == pytest.approx([0.0, math.radians(90.0)])
+
+
+def test_a_coarse_query_pixel_averages_the_class_over_its_observed_part():
+    """ALS05: 0.5 m -> 1 m, a coarse pixel half observed, the observed half road: its class evidence is 1 (the
+    mean over what was seen) and its validity 0.5; unknown pixels do not dilute it to 0.5."""
+    from bevclassic.alignment._search import query_at
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.raster import BEVRaster
+
+    lay = np.zeros((1, 4, 4), np.float32)
+    lay[0, :, :3] = 1.0
+    valid = np.zeros((4, 4), bool)
+    valid[:, :3] = True
+    layers, vv, frame = query_at(BEVRaster(lay, ("a",), EgoFrame((4, 4), 0.5), valid), ("a",), 1.0)
+    assert frame.shape == (2, 2)
+    np.testing.assert_allclose(vv, [[1.0, 0.5], [1.0, 0.5]])
+    np.testing.assert_allclose(layers[0], np.ones((2, 2)))
+
+
+@pytest.mark.parametrize("resolution", [0.5, 1.0, 2.0])
+def test_a_search_canvas_past_the_window_holds_each_class_mean(resolution):
+    """ALS07, ALS08: the canvas part outside the window is unknown and holds each class's mean over the known
+    part (a quarter of the window is road: 0.25), so it neither rewards nor punishes a placement; at the
+    window's own resolution (the fast path) and at others."""
+    from bevclassic.alignment._search import class_canvas
+
+    lay = np.zeros((1, 40, 40), bool)
+    lay[0, :, :10] = True
+    window = MapRaster(lay, ("a",), MapFrame((0.0, 0.0, 20.0, 20.0), 0.5))
+    layers, known, frame = class_canvas(window, ("a",), (-6.0, 0.0, 20.0, 20.0), resolution)
+    assert frame.bounds[0] <= -6.0 and not known.all() and known.any()
+    np.testing.assert_allclose(layers[0][~known], 0.25, atol=1e-6)
+    assert layers[0][known].mean() == pytest.approx(0.25, abs=1e-6)
+
+
+def test_the_valid_radius_reaches_the_far_corner_of_the_farthest_observed_pixel():
+    """ALS09: one observed pixel, the top-left of a 10 x 10 px query at 1 m (ego at the centre): its far corner
+    is 5 m and 5 m away, so the radius is 5 sqrt 2 (the near corner would give 4 sqrt 2)."""
+    from bevclassic.alignment._search import valid_radius_m
+    from bevclassic.geometry import EgoFrame
+
+    v = np.zeros((10, 10), bool)
+    v[0, 0] = True
+    assert valid_radius_m(v, EgoFrame((10, 10), 1.0)) == pytest.approx(5 * math.sqrt(2))
+    v[0, 0], v[5, 7] = False, True
+    assert valid_radius_m(v, EgoFrame((10, 10), 1.0)) == pytest.approx(math.hypot(3, 1))
+
+
+def test_a_rotated_query_canvas_holds_the_observed_radius_rounded_up():
+    """ALS10: the canvas holding the query at any heading has a half side of the radius rounded up to whole
+    pixels (10.3 m at 1 m/px: 11 px), else the observed corners are cut off when turned."""
+    from bevclassic.alignment._search import rotated_canvas_frame
+    from bevclassic.geometry import EgoFrame
+
+    f = rotated_canvas_frame(EgoFrame((100, 100), 1.0), 10.3)
+    assert f.bounds == (-11.0, -11.0, 11.0, 11.0) and f.shape == (22, 22)
+
+
+def test_a_transform_is_read_as_the_pose_and_its_distortion():
+    """ALS12-ALS15: the query's forward axis is up its image, so the identity reads as heading 90 deg and a
+    rigid turn by 30 deg as 120 deg, with unit scales and no shear; a scale of 0.8
+    is declined as scaling, a mirror as mirroring (not as a shear or a scale)."""
+    from bevclassic.alignment._search import pose_from_transform
+    from bevclassic.geometry import EgoFrame
+
+    qf, mf = EgoFrame((100, 100), 1.0), MapFrame((0.0, 0.0, 200.0, 200.0), 1.0)
+    a = math.radians(30.0)
+    # query pixel (u, v) -> map pixel: turned by 30 deg (counter-clockwise in the world, clockwise on the
+    # image, whose v axis points south), query centre (50, 50) -> map pixel (120, 80) = world (120, 120)
+    rot = np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+
+    def tf(m):
+        t = np.eye(3)
+        t[:2, :2] = m
+        t[:2, 2] = np.array([120.0, 80.0]) - m @ np.array([50.0, 50.0])
+        return t
+
+    ok = pose_from_transform(tf(rot), qf, mf)
+    assert (ok.pose.x, ok.pose.y, ok.pose.yaw) == pytest.approx((120.0, 120.0, math.pi / 2 + a))
+    assert pose_from_transform(tf(np.eye(2)), qf, mf).pose.yaw == pytest.approx(math.pi / 2)
+    assert (ok.scale_forward, ok.scale_left, ok.skew_deg) == pytest.approx((1.0, 1.0, 0.0), abs=1e-9)
+    assert ok.reason_not_rigid(max_scale_error=0.15, max_skew_deg=6.0) == ""
+    small = pose_from_transform(tf(0.8 * rot), qf, mf)
+    assert "scales the query's forward axis by 0.800" in small.reason_not_rigid(max_scale_error=0.15, max_skew_deg=6)
+    mirror = pose_from_transform(tf(rot @ np.diag([1.0, -1.0])), qf, mf)
+    assert mirror.reason_not_rigid(max_scale_error=0.15, max_skew_deg=6.0) == "transform mirrors the query"
+
+
+def test_a_search_canvas_off_the_fast_path_fills_the_unknown_with_the_class_mean():
+    """ALS07: at 1.5 m on a 0.5 m window (no whole canvas pixels: the general path) the canvas columns wholly
+    west of the window hold the class's mean over the known canvas pixels."""
+    from bevclassic.alignment._search import class_canvas
+
+    lay = np.zeros((1, 40, 40), bool)
+    lay[0, :, :10] = True
+    window = MapRaster(lay, ("a",), MapFrame((0.0, 0.0, 20.0, 20.0), 0.5))
+    layers, known, frame = class_canvas(window, ("a",), (-6.0, 0.0, 20.0, 20.0), 1.5)
+    assert frame.bounds == (-6.0, 0.0, 21.0, 21.0) and not known[1:, :4].any()
+    mean = layers[0][known].mean()
+    assert 0.2 < mean < 0.3
+    np.testing.assert_allclose(layers[0][1:, :4], mean, rtol=1e-5)
+
+
+def test_a_turned_query_is_observed_where_most_of_a_canvas_pixel_is():
+    """ALS11: the rotated validity (a coarse level's valid fraction, ``query_at``) counts as observed above 0.5:
+    a query whose east half was seen at 0.4 keeps only its west half, 200 of its 400 m^2, at heading 0 and
+    turned by 45 deg alike."""
+    from bevclassic.alignment._search import rotate_queries, rotated_canvas_frame
+    from bevclassic.geometry import EgoFrame
+
+    qf = EgoFrame((20, 20), 1.0)
+    valid = np.ones((20, 20), np.float32)
+    valid[:, 10:] = 0.4
+    _, masks = rotate_queries(np.ones((1, 20, 20), np.float32), valid, qf, [0.0, math.radians(45.0)],
+                              rotated_canvas_frame(qf))
+    assert masks[0].sum() == 200.0 and abs(masks[1].sum() - 200.0) < 20.0
