@@ -100,3 +100,25 @@ def test_a_fixed_length_option_refuses_a_value_too_many():
     for bad in ([1, 2, 3], [1]):
         with pytest.raises(ConfigError, match=rf"o\.pair: expected 2 values, got {len(bad)}"):
             from_mapping(Opts, {"pair": bad}, where="o")
+
+
+def test_a_later_object_override_merges_into_the_earlier_keys():
+    """CFG16: ``--set a.options.x=1 --set 'a.options={"y": 2}'`` keeps x (it was dropped without a word);
+    a plain value in place of the earlier keys is a conflict."""
+    from bevclassic.config import parse_overrides
+
+    assert parse_overrides(["a.options.x=1", 'a.options={"y": 2}']) == {"a": {"options": {"x": 1, "y": 2}}}
+    assert parse_overrides(["a.options.x=1", 'a.options={"x": 3}']) == {"a": {"options": {"x": 3}}}
+    with pytest.raises(ConfigError, match="conflicts with an earlier one"):
+        parse_overrides(["a.options.x=1", "a.options=5"])
+
+
+def test_a_resolution_that_is_no_whole_multiple_of_the_map_s_is_refused():
+    """FT09: a retrieval level at 1.2 m on a 0.5 m map would be block-averaged as 1.0 m (2 x 2 pixels) and
+    its positions placed 20 % off: refused naming both resolutions."""
+    from bevclassic.errors import InputError
+    from bevclassic.retrieval._features import block_factor
+
+    assert block_factor(2.0, 0.5, "r") == 4 and block_factor(0.3, 0.1, "r") == 3
+    with pytest.raises(InputError, match=r"r: 1\.2 m/px is not a whole multiple of 0\.5 m/px"):
+        block_factor(1.2, 0.5, "r")

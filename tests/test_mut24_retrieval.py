@@ -275,3 +275,21 @@ def test_a_map_canvas_marks_the_columns_past_the_map_unknown():
     assert c.frame.bounds == pytest.approx((150.0, 120.0, 220.0, 170.0))
     assert c.valid[:, :25].min() == 1.0 and c.valid[:, 25:].max() == 0.0
     assert c.channels[:, :, 25:].max() == 0.0 and c.channels[:, :, :25].max() == 1.0
+
+
+def test_the_rerank_searches_every_finalist_only_when_the_answer_is_unsure():
+    """PYR19: a confident answer (margin 0.56 >= final_skip_margin 0.15) re-searches only its best place, to
+    sharpen its pose; two identical places (margin 0) re-search all ``final_places`` finalists, which is what
+    decides between look-alikes."""
+    from bevclassic.raster import render_query
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    from conftest import junction_window, with_twin
+
+    p, win, grid = junction_window()
+    r = PyramidRetriever()
+    sure = r.retrieve(render_query(win, p), r.prepare(win, grid))
+    assert sure.margin >= r.config.final_skip_margin and sure.debug["final_places"] == 1
+    _, twins = with_twin(p, win)
+    unsure = r.retrieve(render_query(twins, p), r.prepare(twins, grid))
+    assert unsure.margin < r.config.final_skip_margin and unsure.debug["final_places"] == r.config.final_places
