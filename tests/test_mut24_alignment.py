@@ -149,3 +149,23 @@ def test_a_turned_query_is_observed_where_most_of_a_canvas_pixel_is():
     _, masks = rotate_queries(np.ones((1, 20, 20), np.float32), valid, qf, [0.0, math.radians(45.0)],
                               rotated_canvas_frame(qf))
     assert masks[0].sum() == 200.0 and abs(masks[1].sum() - 200.0) < 20.0
+
+
+def test_feature_confidence_by_hand():
+    """FEA05, FEA06: (1 - exp(-(inliers - min + 1) / 8)) x min(1, inlier ratio / 0.4), 0 below min_inliers."""
+    from bevclassic.alignment.features import feature_confidence
+
+    assert feature_confidence(6, 20, 6) == pytest.approx((1 - math.exp(-1 / 8)) * 0.75)
+    assert feature_confidence(20, 30, 6) == pytest.approx(1 - math.exp(-15 / 8))
+    assert feature_confidence(5, 6, 6) == 0.0 and feature_confidence(3, 6, 6) == 0.0
+    assert feature_confidence(6, 0, 6) == 0.0
+
+
+def test_opencv_keypoints_become_continuous_full_resolution_pixels():
+    """FEA01, FEA02: OpenCV puts integers on pixel centres, the library on corners: (0, 0) is (0.5, 0.5); a
+    keypoint on the image shrunk by 0.5 is twice as far out on the full-resolution raster."""
+    from bevclassic.alignment.features import _to_continuous
+
+    pts = np.array([[0.0, 0.0], [3.0, 1.0]])
+    np.testing.assert_allclose(_to_continuous(pts, 1.0), [[0.5, 0.5], [3.5, 1.5]])
+    np.testing.assert_allclose(_to_continuous(pts, 0.5), [[1.0, 1.0], [7.0, 3.0]])
