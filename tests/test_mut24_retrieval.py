@@ -293,3 +293,27 @@ def test_the_rerank_searches_every_finalist_only_when_the_answer_is_unsure():
     _, twins = with_twin(p, win)
     unsure = r.retrieve(render_query(twins, p), r.prepare(twins, grid))
     assert unsure.margin < r.config.final_skip_margin and unsure.debug["final_places"] == r.config.final_places
+
+
+def test_the_marking_disc_reaches_the_farthest_observed_marking_plus_the_margin():
+    """FT10, FT11: a query's only marking 30 m to the left of the ego (pixel row 100, column 40 of a 100 m query at
+    0.5 m/px: ego (-0.25, 29.75)) makes the marking channels' disc hypot(-0.25, 29.75) + 4 m; the full disc
+    stays 50 m, and the marking-only channels are group 1."""
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.raster import BEVRaster
+    from bevclassic.retrieval._features import parse_channels, support_groups
+    from bevclassic.retrieval.correlation import default_channels
+
+    lay = np.zeros((len(CLASSES), 200, 200), np.float32)
+    lay[CLASSES.index("stop_line"), 100, 40] = 1.0
+    specs = parse_channels(default_channels())
+    radii, groups = support_groups(specs, BEVRaster(lay, CLASSES, EgoFrame((200, 200), 0.5)), radius_m=50.0,
+                                   margin_m=4.0)
+    assert radii == pytest.approx([50.0, np.hypot(0.25, 29.75) + 4.0])
+    marking = [all(c in ("ped_crossing", "stop_line", "divider") for c in s.classes) for s in specs]
+    assert groups.tolist() == [int(m) for m in marking] and any(marking)
+    # FT11: a marking 1.75 m ahead gives 5.75 m, raised to the 10 m floor
+    lay[:] = 0.0
+    lay[CLASSES.index("stop_line"), 96, 100] = 1.0
+    radii, _ = support_groups(specs, BEVRaster(lay, CLASSES, EgoFrame((200, 200), 0.5)), radius_m=50.0, margin_m=4.0)
+    assert radii == pytest.approx([50.0, 10.0])
