@@ -169,3 +169,29 @@ def test_opencv_keypoints_become_continuous_full_resolution_pixels():
     pts = np.array([[0.0, 0.0], [3.0, 1.0]])
     np.testing.assert_allclose(_to_continuous(pts, 1.0), [[0.5, 0.5], [3.5, 1.5]])
     np.testing.assert_allclose(_to_continuous(pts, 0.5), [[1.0, 1.0], [7.0, 3.0]])
+
+
+def test_correlation_confidence_and_heading_distance_by_hand():
+    """COR02: confidence = clip((1 - max(second, 0) / best) / 0.3, 0, 1), and headings 350 and 10 deg are 20 deg
+    apart (not 340)."""
+    from bevclassic.alignment.correlation import _circ_diff_deg, correlation_confidence
+
+    assert correlation_confidence(0.8, 0.68) == pytest.approx(0.5)
+    assert correlation_confidence(0.8, -0.4) == 1.0 and correlation_confidence(0.8, 0.9) == 0.0
+    assert correlation_confidence(0.0, 0.1) == 0.0
+    assert correlation_confidence(0.5, -0.05) == correlation_confidence(0.5, 0.0) == 1.0
+    np.testing.assert_allclose(_circ_diff_deg(np.array([350.0, 10.0, 180.0, 90.0]), 10.0), [20.0, 0.0, 170.0, 80.0])
+
+
+def test_level_zero_hypotheses_are_apart_by_the_exclusion_in_metres_and_degrees():
+    """COR03: after a pick, every cell within ``exclusion_m`` at a heading within ``exclusion_deg`` is out; a
+    second peak 3 m from the first (exclusion 4 m) at the same heading is never picked, one 5 m off is."""
+    from bevclassic.alignment.correlation import _pick_peaks
+
+    xs = np.arange(11.0)
+    xy = np.stack(np.meshgrid(xs, xs), -1)  # (row, col) -> (x = col, y = row) metres
+    vol = np.zeros((2, 11, 11))
+    vol[0, 5, 5], vol[0, 5, 8], vol[0, 5, 10] = 1.0, 0.9, 0.8
+    vol[1, 5, 5] = 0.95  # the same place turned 180 deg
+    picks = _pick_peaks(vol, np.array([0.0, 180.0]), xy, 3, 4.0, 20.0)
+    assert [(k, r, c) for k, r, c, _ in picks] == [(0, 5, 5), (1, 5, 5), (0, 5, 10)]
