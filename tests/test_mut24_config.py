@@ -122,3 +122,15 @@ def test_a_resolution_that_is_no_whole_multiple_of_the_map_s_is_refused():
     assert block_factor(2.0, 0.5, "r") == 4 and block_factor(0.3, 0.1, "r") == 3
     with pytest.raises(InputError, match=r"r: 1\.2 m/px is not a whole multiple of 0\.5 m/px"):
         block_factor(1.2, 0.5, "r")
+
+
+def test_an_override_naming_another_stage_starts_from_its_own_options():
+    """CFG17: ``--set aligner.name=orb`` on a preset with correlation options gives orb with its own defaults
+    (correlation's options belong to correlation); naming the same stage again merges the options."""
+    from bevclassic.config import apply_overrides
+
+    base = {"aligner": {"name": "correlation", "options": {"a": 1}}, "top_k": 3}
+    assert apply_overrides(base, {"aligner": {"name": "orb"}}) == {"aligner": {"name": "orb"}, "top_k": 3}
+    same = apply_overrides(base, {"aligner": {"name": "correlation", "options": {"b": 2}}})
+    assert same == {"aligner": {"name": "correlation", "options": {"a": 1, "b": 2}}, "top_k": 3}
+    assert base == {"aligner": {"name": "correlation", "options": {"a": 1}}, "top_k": 3}

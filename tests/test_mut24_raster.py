@@ -99,3 +99,12 @@ def test_a_truncated_bitmask_png_is_named_as_cut_short(tmp_path):
     p.write_bytes(p.read_bytes()[:-20])
     with pytest.raises(InputError, match="without its IEND chunk: a truncated file"):
         read_bitmask_png(p, 2)
+
+
+def test_a_map_frame_grows_by_its_margin_on_every_side_and_snaps_outwards():
+    """VRA01: ``map_frame_for`` adds the margin on all four sides, then snaps outwards to whole pixels of the
+    global grid (10.2 -> 10.0, 30.3 -> 30.5 at 0.5 m)."""
+    from bevclassic.vector.rasterize import map_frame_for
+
+    assert map_frame_for((10.0, 20.0, 30.0, 40.0), 0.5, margin_m=5.0).bounds == (5.0, 15.0, 35.0, 45.0)
+    assert map_frame_for((10.2, 20.0, 30.3, 40.0), 0.5).bounds == (10.0, 20.0, 30.5, 40.0)
