@@ -317,3 +317,21 @@ def test_the_marking_disc_reaches_the_farthest_observed_marking_plus_the_margin(
     lay[CLASSES.index("stop_line"), 96, 100] = 1.0
     radii, _ = support_groups(specs, BEVRaster(lay, CLASSES, EgoFrame((200, 200), 0.5)), radius_m=50.0, margin_m=4.0)
     assert radii == pytest.approx([50.0, 10.0])
+
+
+def test_a_channel_with_exactly_the_minimum_structure_takes_part():
+    """FT12-FT14: "at least ``min_channel_area_m2``": a 10 x 10 m query at 0.5 m/px half road has p (1 - p) A =
+    0.25 x 100 m^2 = 25 m^2 of structure exactly (in m^2, not pixels), and takes part at a minimum of 25 m^2, not
+    at 25.5."""
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.raster import BEVRaster
+    from bevclassic.retrieval._features import active_channels, channel_structure_m2, parse_channels, query_pyramid
+
+    lay = np.zeros((len(CLASSES), 20, 20), np.float32)
+    lay[0, :10] = 1.0
+    q = BEVRaster(lay, CLASSES, EgoFrame((20, 20), 0.5))
+    specs = parse_channels({"drivable_area": 1.0, "walkway": 1.0})
+    (full,) = query_pyramid(q, specs, edge_sigma_m=0.0, resolutions=[0.5])
+    assert channel_structure_m2(full).tolist() == [25.0, 0.0]
+    assert active_channels(q, specs, min_area_m2=25.0, edge_sigma_m=0.0, level=full).tolist() == [True, False]
+    assert active_channels(q, specs, min_area_m2=25.5, edge_sigma_m=0.0, level=full).tolist() == [False, False]
