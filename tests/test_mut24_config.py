@@ -134,3 +134,10 @@ def test_an_override_naming_another_stage_starts_from_its_own_options():
     same = apply_overrides(base, {"aligner": {"name": "correlation", "options": {"b": 2}}})
     assert same == {"aligner": {"name": "correlation", "options": {"a": 1, "b": 2}}, "top_k": 3}
     assert base == {"aligner": {"name": "correlation", "options": {"a": 1}}, "top_k": 3}
+
+
+def test_an_override_s_value_may_hold_an_equals_sign():
+    """CFG19: ``key=value`` splits at the first ``=``: a JSON value or a text holding one keeps it."""
+    from bevclassic.config import parse_overrides
+
+    assert parse_overrides(['a.b={"q": "x=y"}', "c=d=e"]) == {"a": {"b": {"q": "x=y"}}, "c": "d=e"}
