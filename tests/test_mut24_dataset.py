@@ -82,3 +82,129 @@ def test_a_sidecar_whose_bounds_are_upside_down_is_refused(tmp_path):
     ds = Dataset(root)
     with pytest.raises(DatasetError, match=r"m\.json.*key 'bounds'.*needs x_max > x_min and y_max > y_min"):
         ds.map_frame(ds["q0"].map, sample=ds["q0"])
+
+
+# --- the map-index cache's key ------------------------------------------------------------------------------
+def test_the_index_key_follows_the_sidecar_the_version_and_a_rewritten_map(tmp_path, monkeypatch):
+    """MI01-MI03: the key hashes the map's PNG and its sidecar's bytes, the classes, the retriever and
+    INDEX_VERSION: moving only the sidecar's bounds, bumping the version or rewriting the PNG each give another
+    key; the same files give the same key. The files are first left 2 s old (past the racy-clean window, their
+    ctime included), so that their hash is memoised and the memo must see the rewrite."""
+    import time
+
+    from bevclassic import mapindex
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    root = _dataset(tmp_path / "ds")
+    png, side = root / "maps" / "m.png", root / "maps" / "m.json"
+    time.sleep(mapindex._RACY_S + 0.1)
+    r = PyramidRetriever()
+    k0 = mapindex.index_key(png, CLASSES, r)
+    assert mapindex.index_key(png, CLASSES, r) == k0
+    assert (str(png.resolve()), str(side.resolve())) in mapindex._FILE_HASHES  # memoised: the memo is tested
+    side.write_text(json.dumps({"resolution_m": 0.5, "bounds": [10.0, 0.0, 110.0, 100.0]}) + "\n")
+    k1 = mapindex.index_key(png, CLASSES, r)
+    assert k1 != k0
+    monkeypatch.setattr(mapindex, "INDEX_VERSION", mapindex.INDEX_VERSION + 1)
+    assert mapindex.index_key(png, CLASSES, r) != k1
+    monkeypatch.undo()
+    png.write_bytes(png.read_bytes() + b"\0")
+    assert mapindex.index_key(png, CLASSES, r) not in (k0, k1)
+
+
+def test_the_cache_cap_refuses_nan():
+    """MI08: a cap of "nan" GB would compare false with every size (never prune): refused like -1."""
+    from bevclassic.errors import InputError
+    from bevclassic.mapindex import _cache_gb
+
+    assert _cache_gb("0", "X") == 0.0 and _cache_gb("inf", "X") == float("inf")
+    for bad in ("nan", "-1", "lots"):
+        with pytest.raises(InputError, match="number of GB >= 0"):
+            _cache_gb(bad, "X")
+
+
+# --- file handling --------------------------------------------------------------------------------------------
+def test_an_atomic_write_gives_a_new_file_the_usual_mode_and_keeps_a_replaced_one_s(tmp_path):
+    """IO01, IO02: a new file is 0666 less the umask (not mkstemp's private 0600: a shared run folder's
+    metrics.json was unreadable to the team); a replaced file keeps its own mode."""
+    import os
+    import stat
+
+    from bevclassic._io import atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        p = tmp_path / "new.json"
+        atomic_write_text(p, "{}\n")
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+        os.chmod(p, 0o640)
+        atomic_write_text(p, "{}\n")
+        assert stat.S_IMODE(p.stat().st_mode) == 0o640 and p.read_text() == "{}\n"
+    finally:
+        os.umask(old)
+
+
+def test_an_interrupted_atomic_write_leaves_the_old_file_and_no_temp_file(tmp_path):
+    """IO03: Ctrl-C inside the block (KeyboardInterrupt is no OSError) removes the temp file; the old file
+    is kept as it was."""
+    from bevclassic._io import atomic_writer
+
+    p = tmp_path / "report.md"
+    p.write_text("old\n")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_writer(p) as f:
+            f.write(b"new, half")
+            raise KeyboardInterrupt
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["report.md"] and p.read_text() == "old\n"
+
+
+def test_byte_windows_overlap_so_a_cut_pattern_is_found_whole(tmp_path):
+    """IO07: each window after the first starts with the last ``overlap`` bytes of the one before (the
+    Lanelet2 sniffing's ``type=lanelet`` tag cut by a window edge is found in the next)."""
+    from bevclassic._io import byte_windows
+
+    p = tmp_path / "b"
+    p.write_bytes(b"0123456789abcdef")
+    assert list(byte_windows(p, chunk=8, overlap=4)) == [b"01234567", b"456789abcdef"]
+
+
+def test_a_folder_holding_only_a_stopped_run_s_lock_counts_as_empty(tmp_path):
+    """IO09: the lock files a command leaves (empty, after every run) are no entries of a folder."""
+    from bevclassic._io import LOCK_FILE, entries_besides_locks
+
+    (tmp_path / LOCK_FILE).write_text("")
+    (tmp_path / ".write.lock").write_text("")
+    assert entries_besides_locks(tmp_path) == []
+    (tmp_path / "a.txt").write_text("x")
+    assert entries_besides_locks(tmp_path) == ["a.txt"]
+
+
+def test_a_torn_last_line_is_cut_and_a_complete_one_gets_its_newline(tmp_path):
+    """TT02, TT03: a kill mid-write leaves a last line without its newline. Torn JSON is cut off at the end of
+    the line before (that line keeps its newline, so the next append starts a line of its own); a complete
+    JSON line only lacking its newline is kept and ended."""
+    from bevclassic.predictions import _repair_torn_tail
+
+    p = tmp_path / "predictions.jsonl"
+    p.write_bytes(b'{"id": "a"}\n{"id": "b", "sc')
+    _repair_torn_tail(p)
+    assert p.read_bytes() == b'{"id": "a"}\n'
+    p.write_bytes(b'{"id": "a"}\n{"id": "b"}')
+    _repair_torn_tail(p)
+    assert p.read_bytes() == b'{"id": "a"}\n{"id": "b"}\n'
+    _repair_torn_tail(p)
+    assert p.read_bytes() == b'{"id": "a"}\n{"id": "b"}\n'
+
+
+def test_a_scheduler_address_needs_a_dask_scheme_and_a_port_in_range():
+    """DIS01, DIS02: ``tcp://head:0`` and ``http://head:8786`` are refused before any work (distributed waited
+    60 s on them); ``tcp://head:8786``, ``head:8786`` and ``tls://[::1]:65535`` are addresses."""
+    from bevclassic.dist import check_scheduler_address
+    from bevclassic.errors import ConfigError
+
+    for ok in ("tcp://head:8786", "head:8786", "tls://[::1]:65535"):
+        assert check_scheduler_address(ok) == ok
+    with pytest.raises(ConfigError, match="port 0 is not in 1..65535"):
+        check_scheduler_address("tcp://head:0")
+    with pytest.raises(ConfigError, match="'http' is not a scheme Dask speaks"):
+        check_scheduler_address("http://head:8786")
