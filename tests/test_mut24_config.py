@@ -141,3 +141,13 @@ def test_an_override_s_value_may_hold_an_equals_sign():
     from bevclassic.config import parse_overrides
 
     assert parse_overrides(['a.b={"q": "x=y"}', "c=d=e"]) == {"a": {"b": {"q": "x=y"}}, "c": "d=e"}
+
+
+def test_an_angle_option_without_a_declared_range_is_not_negative():
+    """CFG20: options in degrees (``..._deg``) fall under the non-negative name rule: a heading separation of
+    -5 deg would keep every heading mode."""
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    assert PyramidRetriever.Config(heading_separation_deg=0.0).heading_separation_deg == 0.0
+    with pytest.raises(ConfigError, match=r"heading_separation_deg: -5\.0 is out of range \(allowed: in \[0, inf\)\)"):
+        PyramidRetriever.Config(heading_separation_deg=-5.0)

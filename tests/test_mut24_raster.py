@@ -108,3 +108,11 @@ def test_a_map_frame_grows_by_its_margin_on_every_side_and_snaps_outwards():
 
     assert map_frame_for((10.0, 20.0, 30.0, 40.0), 0.5, margin_m=5.0).bounds == (5.0, 15.0, 35.0, 45.0)
     assert map_frame_for((10.2, 20.0, 30.3, 40.0), 0.5).bounds == (10.0, 20.0, 30.5, 40.0)
+
+
+def test_a_map_frame_of_a_degenerate_extent_is_one_pixel_wide():
+    """VRA03: bounds of no width (a map holding one north-south line) still make a frame: one pixel wide."""
+    from bevclassic.vector.rasterize import map_frame_for
+
+    f = map_frame_for((10.0, 10.0, 10.0, 20.0), 0.5)
+    assert f.bounds == (10.0, 10.0, 10.5, 20.0) and f.shape == (20, 1)

@@ -335,3 +335,34 @@ def test_a_channel_with_exactly_the_minimum_structure_takes_part():
     assert channel_structure_m2(full).tolist() == [25.0, 0.0]
     assert active_channels(q, specs, min_area_m2=25.0, edge_sigma_m=0.0, level=full).tolist() == [True, False]
     assert active_channels(q, specs, min_area_m2=25.5, edge_sigma_m=0.0, level=full).tolist() == [False, False]
+
+
+def test_a_template_holds_no_value_outside_its_disc():
+    """FT15: templates are premultiplied by their weight, which is 0 outside the ``radius_m`` disc: a query
+    that is road everywhere gives values 0 in the template's corners, as its weights."""
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.raster import BEVRaster
+    from bevclassic.retrieval._features import disc_mask, parse_channels, query_pyramid, templates
+
+    lay = np.zeros((len(CLASSES), 200, 200), np.float32)
+    lay[0] = 1.0
+    specs = parse_channels({"drivable_area": 1.0})
+    (q,) = query_pyramid(BEVRaster(lay, CLASSES, EgoFrame((200, 200), 0.5)), specs, edge_sigma_m=0.0,
+                         resolutions=[2.0])
+    vals, wts = templates(q, [0.3], resolution=2.0, size=50, radius_m=40.0)
+    outside = disc_mask(50, 2.0, 40.0) == 0
+    assert outside.sum() > 500
+    assert vals[0, 0][outside].max() == 0.0 and wts[0][outside].max() == 0.0
+    assert vals[0, 0][~outside].min() > 0.9
+
+
+def test_the_coarse_peak_s_sub_pixel_offset_is_row_then_column():
+    """PYR24: with ``coarse_subpixel`` the fine search starts at the coarse peak refined by parabola: a
+    paraboloid peaking 0.3 rows and -0.2 columns off (3, 4) gives (3.3, 3.8)."""
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    a = np.arange(8.0)
+    surf = 1.0 - 0.1 * (a[:, None] - 3.3) ** 2 - 0.1 * (a[None, :] - 3.8) ** 2
+    r = PyramidRetriever(PyramidRetriever.Config(coarse_subpixel=True))
+    assert r._peak_at(surf, 3, 4) == pytest.approx((3.3, 3.8))
+    assert PyramidRetriever()._peak_at(surf, 3, 4) == (3, 4)
