@@ -116,3 +116,62 @@ def test_a_map_frame_of_a_degenerate_extent_is_one_pixel_wide():
 
     f = map_frame_for((10.0, 10.0, 10.0, 20.0), 0.5)
     assert f.bounds == (10.0, 10.0, 10.5, 20.0) and f.shape == (20, 1)
+
+
+def test_a_render_window_inverted_or_outside_the_map_is_refused():
+    """VRA04, VRA05: ``map render --window`` needs x1 > x0 and y1 > y0 (a window given y1 first was rendered as
+    an empty strip), and refuses one that only touches the map's west edge (nothing of the map in it)."""
+    import pytest
+
+    from bevclassic.errors import InputError
+    from bevclassic.vector.rasterize import window_frame
+
+    assert window_frame((0, 0, 10, 5), 0.5).shape == (10, 20)
+    for w in ((0, 10, 10, 5), (10, 0, 0, 5), (0, 0, 0, 5)):
+        with pytest.raises(InputError, match="inverted or empty"):
+            window_frame(w, 0.5)
+    assert window_frame((-10, 0, 1, 5), 0.5, map_bounds=(0, 0, 100, 100)).bounds == (-10.0, 0.0, 1.0, 5.0)
+    with pytest.raises(InputError, match="lies wholly outside the map"):
+        window_frame((-10, 0, 0, 5), 0.5, map_bounds=(0, 0, 100, 100))
+
+
+def test_dashes_are_cut_from_the_line_s_first_point_whatever_the_window():
+    """VRA06, VRA07, VRA20: (3 m on, 6 m off) from x = 0 on a 28 m line: dashes [0, 3], [9, 12], [18, 21] and
+    the last metre [27, 28]; a window from x = 10 gets the same dashes that meet it, the one it cuts whole."""
+    from shapely.geometry import LineString
+
+    from bevclassic.vector.rasterize import dashed
+
+    line = LineString([(0, 0), (28, 0)])
+
+    def spans(g):
+        return [tuple(float(round(v, 6)) for v in (d.bounds[0], d.bounds[2])) for d in g.geoms]
+
+    assert spans(dashed(line, (3.0, 6.0))) == [(0.0, 3.0), (9.0, 12.0), (18.0, 21.0), (27.0, 28.0)]
+    assert spans(dashed(line, (3.0, 6.0), within=(10.0, -1.0, 28.0, 1.0))) == [(9.0, 12.0), (18.0, 21.0), (27.0, 28.0)]
+
+
+def test_rasterized_areas_and_lines_cover_the_pixels_their_shapes_do():
+    """VRA08-VRA14: at 0.5 m/px a 10 m square with a 2 m hole sets the 400 - 16 pixels whose centres are inside,
+    at its place (rows 20-39, columns 0-19 of a 30 x 20 m frame); a 0.4 m strip (thinner than a pixel) is not
+    lost; a 2 m line is 4 px wide, a 0.8 m one 2 px."""
+    from bevclassic.geometry import MapFrame
+    from bevclassic.vector.model import VectorMap, make_area, make_line
+    from bevclassic.vector.rasterize import rasterize
+
+    sq = make_area([(0, 0), (10, 0), (10, 10), (0, 10)], [[(4, 4), (6, 4), (6, 6), (4, 6)]], id="a",
+                   cls="drivable_area")
+    thin = make_area([(20, 0), (20.4, 0), (20.4, 10), (20, 10)], id="t", cls="walkway")
+    wide = make_line([(0, 15), (30, 15)], id="l", cls="divider", width_m=2.0)
+    mid = make_line([(0, 18), (30, 18)], id="l2", cls="stop_line", width_m=0.8)
+    r = rasterize(VectorMap((sq, thin, wide, mid)), MapFrame((0, 0, 30, 20), 0.5))
+
+    def extent(c):
+        rows, cols = np.nonzero(r.layer(c))
+        return int(r.layer(c).sum()), (rows.min(), rows.max(), cols.min(), cols.max())
+
+    assert extent("drivable_area") == (384, (20, 39, 0, 19))
+    assert not r.layer("drivable_area")[28:32, 8:12].any()  # the hole, x 4-6 and y 4-6
+    assert extent("walkway") == (20, (20, 39, 40, 40))
+    assert extent("divider") == (240, (8, 11, 0, 59))
+    assert extent("stop_line") == (120, (3, 4, 0, 59))
