@@ -14,7 +14,7 @@ from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
 from bevclassic.raster import CLASSES, BEVRaster, MapRaster
 
 
-def _dataset(root, *, valid_cols: int = 50):
+def _dataset(root, *, valid_cols: int = 50, window=None):
     """maps/m.png (a 20 m road along x) and one sample q0 with a 40 x 60 px query at 0.5 m/px whose columns
     from ``valid_cols`` on are unknown; layer 0 is 1 on rows 10-19 everywhere (also where unknown)."""
     fr = MapFrame((0.0, 0.0, 100.0, 100.0), 0.5)
@@ -27,7 +27,8 @@ def _dataset(root, *, valid_cols: int = 50):
     with DatasetWriter(root, grid_cells=4) as w:
         rel = w.add_map("m", MapRaster(lay, CLASSES, fr))
         qr, vr = w.write_query("q0", BEVRaster(q, CLASSES, EgoFrame((40, 60), 0.5), valid))
-        w.add_sample(Sample(id="q0", map=rel, pose=Pose2D(50.0, 50.0, 0.0), query=qr, query_valid=vr))
+        w.add_sample(Sample(id="q0", map=rel, window=window, pose=Pose2D(50.0, 50.0, 0.0), query=qr,
+                            query_valid=vr))
     return root
 
 
@@ -208,3 +209,11 @@ def test_a_scheduler_address_needs_a_dask_scheme_and_a_port_in_range():
         check_scheduler_address("tcp://head:0")
     with pytest.raises(ConfigError, match="'http' is not a scheme Dask speaks"):
         check_scheduler_address("http://head:8786")
+
+
+def test_the_grid_record_gives_the_shortest_and_longest_cell_edge(tmp_path):
+    """DSR04: metrics.json's ``grid.cell_edge_m`` of a 100 m x 60 m window cut 4 x 4 is [15, 25]: both edges of
+    the rectangular cells, not the first twice."""
+    ds = Dataset(_dataset(tmp_path / "ds", window=(0.0, 20.0, 100.0, 80.0)))
+    assert ds.grid(ds["q0"]).cell_size == (25.0, 15.0)
+    assert ds.grid_record() == {"grid_cells": 4, "cell_edge_m": [15.0, 25.0]}

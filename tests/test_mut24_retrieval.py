@@ -366,3 +366,31 @@ def test_the_coarse_peak_s_sub_pixel_offset_is_row_then_column():
     r = PyramidRetriever(PyramidRetriever.Config(coarse_subpixel=True))
     assert r._peak_at(surf, 3, 4) == pytest.approx((3.3, 3.8))
     assert PyramidRetriever()._peak_at(surf, 3, 4) == (3, 4)
+
+
+def test_query_channels_carry_nothing_where_the_query_saw_nothing():
+    """FT16: channels are premultiplied by the validity: an in-memory query (a camera BEV) with evidence 1
+    everywhere but observed only in its west half holds values (and weight) 0 in the east half."""
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.raster import BEVRaster
+    from bevclassic.retrieval._features import parse_channels, query_pyramid
+
+    lay = np.ones((len(CLASSES), 20, 20), np.float32)
+    valid = np.zeros((20, 20), bool)
+    valid[:, :10] = True
+    (q,) = query_pyramid(BEVRaster(lay, CLASSES, EgoFrame((20, 20), 0.5), valid),
+                         parse_channels({"drivable_area": 1.0}), edge_sigma_m=0.0, resolutions=[1.0])
+    np.testing.assert_array_equal(q.weight[:, 5:], 0.0)
+    np.testing.assert_array_equal(q.values[0][:, 5:], 0.0)
+    np.testing.assert_array_equal(q.values[0][:, :5], 1.0)
+
+
+def test_the_place_search_s_rescore_reach_may_not_exceed_the_fine_search():
+    """PYR26: ``place_rescore_m`` and ``place_refine_search_m`` reach at most the fine level's search (its
+    canvas margin): 4.5 m against the default 4 m is refused when built."""
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    assert PyramidRetriever.Config(place_rescore_m=4.0).place_rescore_m == 4.0
+    for name in ("place_rescore_m", "place_refine_search_m"):
+        with pytest.raises(ValueError, match=f"{name} must not exceed the fine level's search"):
+            PyramidRetriever.Config(**{name: 4.5})
