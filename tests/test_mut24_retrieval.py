@@ -394,3 +394,27 @@ def test_the_place_search_s_rescore_reach_may_not_exceed_the_fine_search():
     for name in ("place_rescore_m", "place_refine_search_m"):
         with pytest.raises(ValueError, match=f"{name} must not exceed the fine level's search"):
             PyramidRetriever.Config(**{name: 4.5})
+
+
+def test_the_margin_leaves_out_the_best_cell_s_whole_3x3_block():
+    """COM01, COM02, COM13: margin = (best - best outside its 3 x 3 block) / |best|: the neighbour just south
+    (0.9) is inside the block, so the rival is 0.5 and the margin 0.5; with no cell outside the block the margin
+    is 1, and a best score <= 0 has none (0)."""
+    from bevclassic.retrieval._common import margin_of
+
+    cells = np.full((5, 5), -np.inf)
+    cells[2, 2], cells[3, 2], cells[1, 3], cells[0, 0] = 1.0, 0.9, 0.8, 0.5
+    assert margin_of(cells, (2, 2)) == pytest.approx(0.5)
+    cells[0, 0] = -np.inf
+    assert margin_of(cells, (2, 2)) == 1.0
+    assert margin_of(np.array([[-0.2, -0.5], [-0.9, -0.9]]), (0, 0)) == 0.0
+
+
+def test_inside_fraction_is_each_pixel_s_share_of_the_bounds():
+    """PI01, PI02: 2 m pixels of a frame (0, 0)-(10, 10) against bounds (1, 0, 10, 9): the west column is half
+    inside, the north row half inside, their corner a quarter."""
+    from bevclassic.retrieval.pyramid_index import inside_fraction
+
+    f = inside_fraction(MapFrame((0.0, 0.0, 10.0, 10.0), 2.0), (1.0, 0.0, 10.0, 9.0))
+    assert f.shape == (5, 5)
+    assert f[0, 0] == 0.25 and f[0, 1] == 0.5 and f[1, 0] == 0.5 and f[1:, 1:].min() == 1.0
