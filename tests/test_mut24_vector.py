@@ -34,3 +34,54 @@ def test_av2_lane_marks_give_the_divider_width_and_dashes_of_their_type(tmp_path
     assert got == {"lane_segments.1.left": (0.4, None), "lane_segments.1.right": (0.15, (3.0, 9.0)),
                    "lane_segments.2.left": (0.4, (3.0, 9.0)), "lane_segments.2.right": (0.15, None)}
     assert len(vm.lanes) == 3
+
+
+def _osm_file(tmp_path, ways):
+    """An OSM XML of ``ways`` [(id, [(x, y) metres...], tags)] around test_osm's base point."""
+    from xml.sax.saxutils import quoteattr
+
+    from test_osm import _ll
+
+    lines = ["<?xml version='1.0' encoding='UTF-8'?>", "<osm version='0.6' generator='test'>"]
+    refs, nid = [], 1
+    for wid, pts, tags in ways:
+        ids = []
+        for x, y in pts:
+            lat, lon = _ll(x, y)
+            lines.append(f"  <node id='{nid}' version='1' lat='{lat:.10f}' lon='{lon:.10f}'/>")
+            ids.append(nid)
+            nid += 1
+        refs.append((wid, ids, tags))
+    for wid, ids, tags in refs:
+        nd = "".join(f"<nd ref='{r}'/>" for r in ids)
+        t = "".join(f"<tag k='{k}' v={quoteattr(v)}/>" for k, v in tags.items())
+        lines.append(f"  <way id='{wid}' version='1'>{nd}{t}</way>")
+    lines.append("</osm>")
+    p = tmp_path / "t.osm"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_osm_widths_in_feet_and_out_of_range_one_way_against_the_way_and_a_left_sidewalk(tmp_path):
+    """OSM02-OSM04, OSM13: width=24'6" is 7.4676 m; width=50 is no carriageway (1..40 m) and the class's 5.5 m
+    is used, said in the notes; oneway=-1 drives against the way's node order; sidewalk=left draws the left
+    side only (north of an eastward way)."""
+    from test_osm import BASE, PROJ
+
+    p = _osm_file(tmp_path, [(1, [(0, 0), (100, 0)], {"highway": "residential", "width": "24'6\"", "sidewalk": "left"}),
+                             (2, [(0, 50), (100, 50)], {"highway": "residential", "width": "50"}),
+                             (3, [(0, 100), (100, 100)], {"highway": "primary", "oneway": "-1"})])
+    vm = read_vector_map(p, "osm", projection=PROJ)
+
+    def height(fid):
+        g = next(f.geometry for f in vm.features if f.id == fid)
+        return g.bounds[3] - g.bounds[1]
+
+    assert height("way 1") == pytest.approx((24 + 6 / 12) * 0.3048, abs=0.02)
+    assert height("way 2") == pytest.approx(5.5, abs=0.02)
+    assert any("width='50'" in n and "1..40" in n for n in vm.notes)
+    walks = [f for f in vm.features if f.cls == "walkway"]
+    assert [f.id for f in walks] == ["way 1.sidewalk:left"]
+    assert walks[0].geometry.bounds[1] - BASE[1] == pytest.approx(3.73, abs=0.02)
+    primary = [np.asarray(ln.coords) - BASE for ln in vm.lanes if abs(np.asarray(ln.coords)[0, 1] - BASE[1] - 100) < 5]
+    assert len(primary) == 1 and primary[0][0, 0] > primary[0][-1, 0]  # westwards
