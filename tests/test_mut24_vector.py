@@ -85,3 +85,48 @@ def test_osm_widths_in_feet_and_out_of_range_one_way_against_the_way_and_a_left_
     assert walks[0].geometry.bounds[1] - BASE[1] == pytest.approx(3.73, abs=0.02)
     primary = [np.asarray(ln.coords) - BASE for ln in vm.lanes if abs(np.asarray(ln.coords)[0, 1] - BASE[1] - 100) < 5]
     assert len(primary) == 1 and primary[0][0, 0] > primary[0][-1, 0]  # westwards
+
+
+def _geojson(tmp_path, features, **top):
+    p = tmp_path / "m.geojson"
+    p.write_text(json.dumps({"type": "FeatureCollection", "features": features, **top}))
+    return p
+
+
+def _feature(layer, gtype, coords, **props):
+    return {"type": "Feature", "properties": {"layer": layer, **props}, "geometry": {"type": gtype, "coordinates": coords}}
+
+
+def test_geojson_polygon_holes_dashes_and_a_text_boolean(tmp_path):
+    """GJ01-GJ03: a polygon's inner rings are holes (100 - 4 m^2); ``"dashed": true`` dashes a line 3 m on, 6 m
+    off, and the text "false" is refused (bool("false") is True: a GIS export's text drew a solid line dashed)."""
+    from bevclassic.errors import InputError
+
+    sq = [[[0, 0], [10, 0], [10, 10], [0, 10], [0, 0]], [[4, 4], [6, 4], [6, 6], [4, 6], [4, 4]]]
+    p = _geojson(tmp_path, [_feature("drivable_area", "Polygon", sq),
+                            _feature("divider", "LineString", [[0, 20], [30, 20]], dashed=True, width_m=0.15),
+                            _feature("divider", "LineString", [[0, 25], [30, 25]], dashed=False)])
+    vm = read_vector_map(p, wgs84=False)
+    assert vm.of_class("drivable_area")[0].geometry.area == pytest.approx(96.0)
+    assert [f.dash_m for f in vm.of_class("divider")] == [(3.0, 6.0), None]
+    bad = _geojson(tmp_path, [_feature("divider", "LineString", [[0, 20], [30, 20]], dashed="false")])
+    with pytest.raises(InputError, match=r"features\[0\]\.properties\.dashed.*must be true or false, got 'false'"):
+        read_vector_map(bad, wgs84=False)
+
+
+def test_geojson_degrees_are_projected_longitude_first_and_a_bad_latitude_is_named(tmp_path):
+    """GJ04, GJ06: (longitude, latitude) at 60 N: 0.001 deg of longitude is about 55.6 m and 0.001 deg of latitude
+    about 111.4 m, so the segment is about 124.5 m long and runs north-north-east (the UTM grid turns it by under
+    2 deg); a position with latitude 120 is named by its key, not refused as a whole file."""
+    from bevclassic.errors import InputError
+
+    p = _geojson(tmp_path, [_feature("divider", "LineString", [[24.940, 60.170], [24.941, 60.171]])],
+                 crs={"type": "name", "properties": {"name": "EPSG:4326"}})
+    (f,) = read_vector_map(p).of_class("divider")
+    (x0, y0), (x1, y1) = np.asarray(f.geometry.coords)
+    assert np.hypot(x1 - x0, y1 - y0) == pytest.approx(124.5, abs=1.0)
+    assert np.degrees(np.arctan2(x1 - x0, y1 - y0)) == pytest.approx(26.5, abs=2.5)
+    bad = _geojson(tmp_path, [_feature("divider", "LineString", [[24.94, 60.17], [24.94, 120.0]])], crs=
+                   {"type": "name", "properties": {"name": "EPSG:4326"}})
+    with pytest.raises(InputError, match=r"features\[0\]\.geometry\.coordinates\[1\].*latitude 120 is outside \+-90"):
+        read_vector_map(bad)
