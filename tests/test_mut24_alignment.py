@@ -195,3 +195,20 @@ def test_level_zero_hypotheses_are_apart_by_the_exclusion_in_metres_and_degrees(
     vol[1, 5, 5] = 0.95  # the same place turned 180 deg
     picks = _pick_peaks(vol, np.array([0.0, 180.0]), xy, 3, 4.0, 20.0)
     assert [(k, r, c) for k, r, c, _ in picks] == [(0, 5, 5), (1, 5, 5), (0, 5, 10)]
+
+
+def test_the_ratio_test_drops_an_ambiguous_match_and_keeps_a_clear_one():
+    """FEA03, FEA04: Lowe's test keeps a query descriptor's best map match only when it is below ``ratio`` x
+    the second best: query 0 sits between two map descriptors 1 and 1.1 away (ratio 0.91 > 0.8: dropped),
+    query 1 is 0.5 from one and 9 from the next (kept). With the mutual check, a map descriptor's own best
+    query must be the same one."""
+    from bevclassic.alignment.features import SiftAligner
+
+    dm = np.array([[0, 0, 0, 0], [2.1, 0, 0, 0], [10, 10, 0, 0], [30, 30, 30, 30]], np.float32)
+    dq = np.array([[1, 0, 0, 0], [10, 10.5, 0, 0], [30, 30, 30, 31]], np.float32)
+    plain = SiftAligner(SiftAligner.Config(mutual=False))
+    assert plain.match(dq, dm).tolist() == [[1, 2], [2, 3]]
+    # query 3 is map 3's best too, but map 3's nearest query is 2: the mutual check keeps only (2, 3) of the two
+    dq2 = np.vstack([dq, [[30, 30, 30, 33]]]).astype(np.float32)
+    assert plain.match(dq2, dm).tolist() == [[1, 2], [2, 3], [3, 3]]
+    assert SiftAligner(SiftAligner.Config()).match(dq2, dm).tolist() == [[1, 2], [2, 3]]

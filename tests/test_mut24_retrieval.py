@@ -418,3 +418,18 @@ def test_inside_fraction_is_each_pixel_s_share_of_the_bounds():
     f = inside_fraction(MapFrame((0.0, 0.0, 10.0, 10.0), 2.0), (1.0, 0.0, 10.0, 9.0))
     assert f.shape == (5, 5)
     assert f[0, 0] == 0.25 and f[0, 1] == 0.5 and f[1, 0] == 0.5 and f[1:, 1:].min() == 1.0
+
+
+def test_a_window_reaching_past_a_map_index_s_border_is_refused():
+    """PI03: a view's canvas must lie inside the whole-map canvas on every side: one reaching past the east or
+    south border was sliced short (numpy clips) and scored against the wrong positions."""
+    from bevclassic.errors import InputError
+    from bevclassic.retrieval.pyramid_index import LocalCanvas, window_slice
+
+    level = LocalCanvas(np.zeros((1, 10, 10), np.float32), np.ones((10, 10), np.float32),
+                        MapFrame((0.0, 0.0, 10.0, 10.0), 1.0), 0, 0)
+    view, pad = window_slice(level, SearchGrid((2.0, 2.0, 8.0, 8.0), 2), 1, 0)
+    assert pad == 1 and view.frame.bounds == (1.0, 1.0, 9.0, 9.0) and view.channels.shape == (1, 8, 8)
+    for window in ((4.0, 2.0, 10.0, 8.0), (2.0, 0.0, 8.0, 6.0)):
+        with pytest.raises(InputError, match="reaches past the map index's border"):
+            window_slice(level, SearchGrid(window, 2), 1, 0)
