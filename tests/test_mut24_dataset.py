@@ -217,3 +217,22 @@ def test_the_grid_record_gives_the_shortest_and_longest_cell_edge(tmp_path):
     ds = Dataset(_dataset(tmp_path / "ds", window=(0.0, 20.0, 100.0, 80.0)))
     assert ds.grid(ds["q0"]).cell_size == (25.0, 15.0)
     assert ds.grid_record() == {"grid_cells": 4, "cell_edge_m": [15.0, 25.0]}
+
+
+def test_a_sample_s_digest_changes_with_the_grid_it_is_cut_by(tmp_path):
+    """DSR07, DSR08: a prediction is resumed only while its sample's digest is unchanged: dataset.json's grid
+    (grid_cells 4 -> 5 would score the old cells on the new grid) and a rewritten query file (same size, new
+    mtime) each change it; reopening the same files does not."""
+    import os
+
+    root = _dataset(tmp_path / "ds")
+    d0 = Dataset(root).digest(Dataset(root)["q0"])
+    assert Dataset(root).digest(Dataset(root)["q0"]) == d0
+    head = json.loads((root / "dataset.json").read_text())
+    (root / "dataset.json").write_text(json.dumps({**head, "grid_cells": 5}))
+    d1 = Dataset(root).digest(Dataset(root)["q0"])
+    assert d1 != d0
+    q = root / "queries" / "q0.png"
+    st = q.stat()
+    os.utime(q, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    assert Dataset(root).digest(Dataset(root)["q0"]) not in (d0, d1)

@@ -433,3 +433,13 @@ def test_a_window_reaching_past_a_map_index_s_border_is_refused():
     for window in ((4.0, 2.0, 10.0, 8.0), (2.0, 0.0, 8.0, 6.0)):
         with pytest.raises(InputError, match="reaches past the map index's border"):
             window_slice(level, SearchGrid(window, 2), 1, 0)
+
+
+def test_coarse_peaks_are_at_least_the_nms_radius_apart():
+    """COM03: "at least ``radius`` px apart": a second peak exactly 3 px from the first (the default 12 m at 4 m)
+    is suppressed, the one 4 px away is the next peak."""
+    from bevclassic.retrieval._common import nms_peaks
+
+    s = np.zeros((11, 11))
+    s[5, 5], s[5, 8], s[5, 9] = 1.0, 0.9, 0.5
+    assert nms_peaks(s, 2, 3.0) == [(5, 5), (5, 9)]
