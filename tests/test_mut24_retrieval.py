@@ -443,3 +443,29 @@ def test_coarse_peaks_are_at_least_the_nms_radius_apart():
     s = np.zeros((11, 11))
     s[5, 5], s[5, 8], s[5, 9] = 1.0, 0.9, 0.5
     assert nms_peaks(s, 2, 3.0) == [(5, 5), (5, 9)]
+
+
+def test_the_shared_peak_and_position_helpers_by_hand():
+    """COM04, COM06-COM12: the one parabola fit (peak of (-1, 0.9), (0, 1), (1, 0.8) at -1/6), no fit on a
+    surface's edge, the headings lattice from 0, k heading modes, and the positions of a rectangular window:
+    (h, w) = (3, 5) positions 2 m apart from (10, 20), nearest position by rounding, cells pooled and ranked
+    row by row."""
+    import math
+
+    from bevclassic.retrieval import _common as C
+
+    assert C.parabola(0.9, 1.0, 0.8) == pytest.approx(-1 / 6)
+    surf = np.array([[1.0, 0.5], [0.9, 0.2], [0.1, 0.0]])
+    assert C.peak_offset(surf, 0, 0) == (0.0, 0.0)
+    assert C.yaw_grid(4) == pytest.approx([0.0, math.pi / 2, math.pi, 3 * math.pi / 2])
+    modes = C.heading_modes(np.array([0.1, 0.9, 0.2, 0.1, 0.8, 0.3, 0.1, 0.7]), C.yaw_grid(8), 2,
+                            min_separation=math.radians(30))
+    assert [round(s, 6) for _, s in modes] == [0.9, 0.8]
+    grid = SearchGrid((10.0, 14.0, 20.0, 20.0), (2, 3))
+    pos = C.Positions.at(grid, (10.0, 20.0), 2.0, (3, 5), np.array([0, 0, 1]), np.array([0, 0, 1, 1, 2]))
+    assert pos.frame.bounds == (10.0, 14.0, 20.0, 20.0) and pos.shape == (3, 5)
+    assert pos.indices_of([(11.3, 18.7), (10.9, 19.1)]) == [(1, 1), (0, 0)]
+    surface = np.arange(15.0).reshape(3, 5)
+    cells = C.cell_pool(surface, pos)
+    np.testing.assert_array_equal(cells, [[6.0, 8.0, 9.0], [11.0, 13.0, 14.0]])
+    assert list(C.top_cells(cells, surface, pos, 2)) == [((1, 2), (2, 4)), ((1, 1), (2, 3))]
