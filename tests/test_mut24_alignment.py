@@ -212,3 +212,22 @@ def test_the_ratio_test_drops_an_ambiguous_match_and_keeps_a_clear_one():
     dq2 = np.vstack([dq, [[30, 30, 30, 33]]]).astype(np.float32)
     assert plain.match(dq2, dm).tolist() == [[1, 2], [2, 3], [3, 3]]
     assert SiftAligner(SiftAligner.Config()).match(dq2, dm).tolist() == [[1, 2], [2, 3]]
+
+
+def test_a_placement_with_no_overlap_or_no_contrast_scores_by_its_rule():
+    """NC12, NC14: ``ncc_at`` is -1 when the query covers no known canvas pixel (the worst score, so such a
+    placement never wins) and 0 when the map under it is constant (no evidence either way); the query on its
+    own map is 1."""
+    from bevclassic.geometry import EgoFrame, Pose2D
+    from bevclassic.ncc import ncc_at
+    from bevclassic.raster import render_query
+
+    lay = np.zeros((1, 80, 80), bool)
+    lay[0, 35:45, :] = True
+    m = MapRaster(lay, ("a",), MapFrame((0.0, 0.0, 40.0, 40.0), 0.5))
+    pose = Pose2D(20.0, 20.0, 0.0)
+    q = render_query(m, pose, EgoFrame((20, 20), 0.5))
+    layers = m.layers.astype(np.float32)
+    assert ncc_at(q, layers, m.frame, pose, ("a",)) == pytest.approx(1.0)
+    assert ncc_at(q, layers, m.frame, Pose2D(500.0, 500.0, 0.0), ("a",)) == -1.0
+    assert ncc_at(q, np.ones_like(layers), m.frame, pose, ("a",)) == 0.0
