@@ -236,3 +236,52 @@ def test_a_sample_s_digest_changes_with_the_grid_it_is_cut_by(tmp_path):
     st = q.stat()
     os.utime(q, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
     assert Dataset(root).digest(Dataset(root)["q0"]) not in (d0, d1)
+
+
+def test_validate_warns_of_a_pose_outside_its_window_and_of_a_yaw_in_degrees(tmp_path):
+    """DSV01, DSV02: legal but likely mistakes, each a warning naming file, line and key: a true position
+    outside the sample's search window (it can only score a miss) and a yaw of 90 (degrees, not radians)."""
+    from bevclassic.dataset import validate_dataset
+
+    root = _dataset(tmp_path / "ds", window=(60.0, 60.0, 100.0, 100.0))
+    line = json.loads((root / "samples.jsonl").read_text())
+    line["pose"]["yaw"] = 7.0
+    (root / "samples.jsonl").write_text(json.dumps(line) + "\n")
+    ds, errors, summary = validate_dataset(root)
+    assert errors == []
+    w = summary["warnings"]
+    assert len(w) == 2
+    assert "samples.jsonl:1, key 'pose'" in w[0] and "(50, 50) lies outside the sample's window" in w[0]
+    assert "key 'pose.yaw'" in w[1] and "yaw 7 is more than 2 pi" in w[1]
+
+
+def test_the_writer_refuses_a_sample_id_twice_and_a_window_cells_of_cell_m_cannot_cut(tmp_path):
+    """DSW04, DSW06: a second sample "q0" and, with ``cell_m`` 30, a window 100 m wide are errors when added
+    (the reader refused the whole dataset after it was written)."""
+    fr = MapFrame((0.0, 0.0, 120.0, 120.0), 0.5)
+    m = MapRaster(np.zeros((len(CLASSES),) + fr.shape, bool), CLASSES, fr)
+    bev = BEVRaster(np.zeros((len(CLASSES), 4, 4), np.float32), CLASSES, EgoFrame((4, 4), 0.5))
+    with DatasetWriter(tmp_path / "a", grid_cells=4) as w:
+        rel, (q, _) = w.add_map("m", m), w.write_query("q", bev)
+        w.add_sample(Sample(id="q0", map=rel, pose=Pose2D(5.0, 5.0, 0.0), query=q))
+        with pytest.raises(ValueError, match="duplicate sample id 'q0'"):
+            w.add_sample(Sample(id="q0", map=rel, pose=Pose2D(6.0, 5.0, 0.0), query=q))
+    with DatasetWriter(tmp_path / "b", cell_m=30.0) as w:
+        rel, (q, _) = w.add_map("m", m), w.write_query("q", bev)
+        w.add_sample(Sample(id="ok", map=rel, window=(0.0, 0.0, 90.0, 60.0), pose=Pose2D(5.0, 5.0, 0.0), query=q))
+        with pytest.raises(ValueError, match="sample 'bad'"):
+            w.add_sample(Sample(id="bad", map=rel, window=(0.0, 0.0, 100.0, 60.0), pose=Pose2D(5.0, 5.0, 0.0),
+                                query=q))
+
+
+def test_a_map_png_of_the_transposed_size_is_refused(tmp_path):
+    """DSR09: a 100 x 200 px map whose sidecar says 200 x 100 (same pixel count) is refused naming both sizes,
+    before it is decoded."""
+    import cv2
+
+    root = _dataset(tmp_path / "ds")
+    (root / "maps" / "m.json").write_text(json.dumps({"resolution_m": 0.5, "bounds": [0, 0, 100, 50]}))
+    cv2.imwrite(str(root / "maps" / "m.png"), np.zeros((200, 100), np.uint8))
+    ds = Dataset(root)
+    with pytest.raises(DatasetError, match=r"raster is 100 x 200 px but its sidecar bounds at 0\.5 m/px need 200 x 100"):
+        ds.load_map(ds["q0"].map, sample=ds["q0"])
