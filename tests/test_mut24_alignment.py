@@ -231,3 +231,27 @@ def test_a_placement_with_no_overlap_or_no_contrast_scores_by_its_rule():
     assert ncc_at(q, layers, m.frame, pose, ("a",)) == pytest.approx(1.0)
     assert ncc_at(q, layers, m.frame, Pose2D(500.0, 500.0, 0.0), ("a",)) == -1.0
     assert ncc_at(q, np.ones_like(layers), m.frame, pose, ("a",)) == 0.0
+
+
+def test_rigid_ransac_recovers_a_turn_at_utm_coordinates_and_refuses_what_it_cannot_fix():
+    """RAN02, RAN03, RAN05: 20 points in a 100 m square at UTM-size coordinates (500 km, 5000 km), turned by 30 deg and
+    moved, plus 5 outliers: the rigid fit is the true transform to a millimetre (float32 of the raw
+    coordinates is 0.5 m coarse) and exactly the 20 are inliers; inliers all within the threshold of one
+    another fix no rotation (None); a homography needs 4 points."""
+    from bevclassic.alignment.ransac import ransac_fit
+
+    rng = np.random.default_rng(3)
+    src = rng.uniform(0, 100, (25, 2)) + [500_000.0, 5_000_000.0]
+    a = math.radians(30.0)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    t = np.array([12.5, -7.25])
+    dst = src @ rot.T + t
+    dst[20:] += rng.uniform(20, 40, (5, 2))
+    m, inl = ransac_fit(src, dst, model="rigid", threshold=0.5, iterations=2000)
+    assert inl.tolist() == [True] * 20 + [False] * 5
+    np.testing.assert_allclose(m[:2, :2], rot, atol=1e-7)
+    np.testing.assert_allclose(src[:20] @ m[:2, :2].T + m[:2, 2], dst[:20], atol=1e-3)
+    tight = src[:1] + rng.uniform(0, 0.2, (10, 2))
+    assert ransac_fit(tight, tight @ rot.T + t, model="rigid", threshold=0.5, iterations=200)[0] is None
+    t3, inl3 = ransac_fit(src[:3], dst[:3], model="homography", threshold=1.0, iterations=100)
+    assert t3 is None and inl3.tolist() == [False] * 3
