@@ -130,3 +130,21 @@ def test_geojson_degrees_are_projected_longitude_first_and_a_bad_latitude_is_nam
                    {"type": "name", "properties": {"name": "EPSG:4326"}})
     with pytest.raises(InputError, match=r"features\[0\]\.geometry\.coordinates\[1\].*latitude 120 is outside \+-90"):
         read_vector_map(bad)
+
+
+def test_lanelet2_two_way_lanes_and_a_zebra_bounded_lanelet(tmp_path):
+    """LL02, LL04: a road lanelet without ``one_way`` is one-way (the Lanelet2 default "yes": one lane line);
+    ``one_way=no`` adds the reversed lane; a lanelet bounded by a ``zebra_marking`` way is a crossing too."""
+    from test_vector import _osm
+
+    p = _osm(tmp_path)
+    xml = p.read_text()
+    p.write_text(xml.replace("<tag k='one_way' v='yes'/>", ""))
+    assert len(read_vector_map(p).lanes) == 1
+    p.write_text(xml.replace("<tag k='one_way' v='yes'/>", "<tag k='one_way' v='no'/>"))
+    lanes = [np.asarray(ln.coords) for ln in read_vector_map(p).lanes]
+    assert len(lanes) == 2 and np.allclose(lanes[0], lanes[1][::-1])
+    p.write_text(xml.replace("<tag k='type' v='curbstone'/>", "<tag k='type' v='zebra_marking'/>"))
+    vm = read_vector_map(p)
+    crossings = [f for f in vm.of_class("ped_crossing") if f.id == "relation 100"]
+    assert len(crossings) == 1 and crossings[0].geometry.area == pytest.approx(400.0, rel=0.01)
