@@ -255,3 +255,23 @@ def test_rigid_ransac_recovers_a_turn_at_utm_coordinates_and_refuses_what_it_can
     assert ransac_fit(tight, tight @ rot.T + t, model="rigid", threshold=0.5, iterations=200)[0] is None
     t3, inl3 = ransac_fit(src[:3], dst[:3], model="homography", threshold=1.0, iterations=100)
     assert t3 is None and inl3.tolist() == [False] * 3
+
+
+def test_a_feature_match_outside_the_candidate_s_block_is_declined():
+    """FEA07: the aligner searches the candidate's 3 x 3 block; ORB finds the junction 4 m past the block of the
+    cell two columns west (its map canvas reaches 60 m beyond), and declines it naming the block, with
+    confidence 0; at the true cell the same match is the answer."""
+    from bevclassic import registry
+    from bevclassic.raster import render_query
+
+    from conftest import junction_window
+
+    p, win, grid = junction_window()
+    row, col = grid.cell_of(p.xy)
+    q = render_query(win, p)
+    orb = registry.create("aligner", "orb")
+    there = orb.align(q, win, grid, Candidate((row, col), 1.0))
+    assert there.ok and math.hypot(there.pose.x - p.x, there.pose.y - p.y) < 1.0
+    off = orb.align(q, win, grid, Candidate((row, col - 2), 1.0))
+    assert not off.ok and off.confidence == 0.0 and "lies outside the block" in off.reason
+    assert math.hypot(off.pose.x - p.x, off.pose.y - p.y) < 1.0
