@@ -275,3 +275,16 @@ def test_a_feature_match_outside_the_candidate_s_block_is_declined():
     off = orb.align(q, win, grid, Candidate((row, col - 2), 1.0))
     assert not off.ok and off.confidence == 0.0 and "lies outside the block" in off.reason
     assert math.hypot(off.pose.x - p.x, off.pose.y - p.y) < 1.0
+
+
+def test_joint_ncc_scores_are_clipped_to_minus_one_one():
+    """NC03: the joint NCC is clipped to [-1, 1] (FFT round-off puts an exact match a hair above 1, which
+    would outrank a true 1.0); a placement whose map variance is below the floor, or an empty mask, scores 0."""
+    from bevclassic.ncc import normalise
+
+    num = np.array([[2.0, -3.0, 0.5, 1.0]])
+    out = normalise(num, np.array([1.0]), np.array([[1.0, 1.0, 1.0, 1e-9]]), np.array([10.0]), combine="joint",
+                    min_var=1e-6)
+    np.testing.assert_allclose(out, [[1.0, -1.0, 0.5, 0.0]])
+    empty = normalise(num, np.array([1.0]), np.ones((1, 4)), np.array([0.0]), combine="joint", min_var=1e-6)
+    np.testing.assert_array_equal(empty, np.zeros((1, 4)))
