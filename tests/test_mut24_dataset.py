@@ -285,3 +285,15 @@ def test_a_map_png_of_the_transposed_size_is_refused(tmp_path):
     ds = Dataset(root)
     with pytest.raises(DatasetError, match=r"raster is 100 x 200 px but its sidecar bounds at 0\.5 m/px need 200 x 100"):
         ds.load_map(ds["q0"].map, sample=ds["q0"])
+
+
+def test_a_lidar_sweep_more_than_250_m_off_is_named_as_a_world_pose():
+    """DSV03: a ``lidar_history`` rel_pose 300 m from the current ego frame (a world pose written by mistake)
+    is warned of; 200 m (within a lidar BEV's reach of any sweep) is not, nor a record without numbers."""
+    from bevclassic.dataset.validate import SWEEP_REACH_M, _sweep_out_of_reach
+
+    assert SWEEP_REACH_M == 250.0
+    far = _sweep_out_of_reach({"rel_pose": {"x": 300.0, "y": 0.0, "yaw": 0.0}})
+    assert far is not None and "300 m from the current ego frame" in far
+    assert _sweep_out_of_reach({"rel_pose": {"x": 200.0, "y": 100.0, "yaw": 0.0}}) is None
+    assert _sweep_out_of_reach({"rel_pose": {"x": "far", "y": 0.0}}) is None

@@ -148,3 +148,19 @@ def test_lanelet2_two_way_lanes_and_a_zebra_bounded_lanelet(tmp_path):
     vm = read_vector_map(p)
     crossings = [f for f in vm.of_class("ped_crossing") if f.id == "relation 100"]
     assert len(crossings) == 1 and crossings[0].geometry.area == pytest.approx(400.0, rel=0.01)
+
+
+def test_av2_empty_tables_an_empty_map_is_an_error_an_empty_layer_a_note(tmp_path):
+    """AV06: an empty ``drivable_areas`` table is no map (an error naming it); empty ``lane_segments`` and
+    ``pedestrian_crossings`` are legal (a log on a road without crossings) and listed in the notes."""
+    from bevclassic.errors import InputError
+
+    area = {"1": {"id": 1, "area_boundary": [_pt(0, 0), _pt(50, 0), _pt(50, 8), _pt(0, 8)]}}
+    p = tmp_path / "log_map_archive_e.json"
+    p.write_text(json.dumps({"drivable_areas": area, "lane_segments": {}, "pedestrian_crossings": []}))
+    vm = read_vector_map(p)
+    assert vm.count()["drivable_area"] == 1
+    assert set(vm.notes) == {"lane_segments is empty", "pedestrian_crossings is empty"}
+    p.write_text(json.dumps({"drivable_areas": {}, "lane_segments": {}}))
+    with pytest.raises(InputError, match="key 'drivable_areas'.*layer is present but empty"):
+        read_vector_map(p)
