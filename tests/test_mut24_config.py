@@ -80,7 +80,8 @@ def test_a_boolean_option_reads_text_true_and_false_spellings():
     def read(v):
         return from_mapping(PyramidRetriever.Config, {"coarse_subpixel": v}, where="r").coarse_subpixel
 
-    assert [read(v) for v in ("1", "yes", "TRUE", "0", "no", "False", True, False)] == [True] * 3 + [False] * 3 + [True, False]
+    got = [read(v) for v in ("1", "yes", "TRUE", "0", "no", "False", True, False)]
+    assert got == [True] * 3 + [False] * 3 + [True, False]
     with pytest.raises(ConfigError, match=r"r\.coarse_subpixel: expected true/false, got 'on'"):
         read("on")
 

@@ -69,7 +69,8 @@ def test_a_path_into_a_sibling_folder_named_like_the_dataset_leads_outside(tmp_p
     line["map"] = "../ds_other/maps/m.png"
     (root / "samples.jsonl").write_text(json.dumps(line) + "\n")
     assert (other / "maps" / "m.png").is_file()
-    with pytest.raises(DatasetError, match=r"samples\.jsonl:1, key 'map': path '\.\./ds_other/maps/m\.png' leads outside"):
+    with pytest.raises(DatasetError,
+                       match=r"samples\.jsonl:1, key 'map': path '\.\./ds_other/maps/m\.png' leads outside"):
         ds = Dataset(root)
         ds.load_map(ds["q0"].map, sample=ds["q0"])
     ds = Dataset(root, allow_outside=True)
@@ -283,7 +284,8 @@ def test_a_map_png_of_the_transposed_size_is_refused(tmp_path):
     (root / "maps" / "m.json").write_text(json.dumps({"resolution_m": 0.5, "bounds": [0, 0, 100, 50]}))
     cv2.imwrite(str(root / "maps" / "m.png"), np.zeros((200, 100), np.uint8))
     ds = Dataset(root)
-    with pytest.raises(DatasetError, match=r"raster is 100 x 200 px but its sidecar bounds at 0\.5 m/px need 200 x 100"):
+    with pytest.raises(DatasetError,
+                       match=r"raster is 100 x 200 px but its sidecar bounds at 0\.5 m/px need 200 x 100"):
         ds.load_map(ds["q0"].map, sample=ds["q0"])
 
 

@@ -94,7 +94,8 @@ def _geojson(tmp_path, features, **top):
 
 
 def _feature(layer, gtype, coords, **props):
-    return {"type": "Feature", "properties": {"layer": layer, **props}, "geometry": {"type": gtype, "coordinates": coords}}
+    return {"type": "Feature", "properties": {"layer": layer, **props},
+            "geometry": {"type": gtype, "coordinates": coords}}
 
 
 def test_geojson_polygon_holes_dashes_and_a_text_boolean(tmp_path):
