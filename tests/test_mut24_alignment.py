@@ -288,3 +288,28 @@ def test_joint_ncc_scores_are_clipped_to_minus_one_one():
     np.testing.assert_allclose(out, [[1.0, -1.0, 0.5, 0.0]])
     empty = normalise(num, np.array([1.0]), np.ones((1, 4)), np.array([0.0]), combine="joint", min_var=1e-6)
     np.testing.assert_array_equal(empty, np.zeros((1, 4)))
+
+
+def test_a_feature_fit_with_fewer_than_min_inliers_is_declined(monkeypatch):
+    """FEA08: RANSAC's transform is only an answer with at least ``min_inliers`` (6) inliers: the junction's true
+    fit, with all but 4 of its inliers dropped, is declined saying so (its confidence is 0 either way)."""
+    from bevclassic import registry
+    from bevclassic.alignment import features
+    from bevclassic.raster import render_query
+
+    from conftest import junction_window
+
+    real = features.ransac_fit
+
+    def four(src, dst, **kw):
+        t, inl = real(src, dst, **kw)
+        keep = np.flatnonzero(inl)[:4]
+        inl = np.zeros_like(inl)
+        inl[keep] = True
+        return t, inl
+
+    monkeypatch.setattr(features, "ransac_fit", four)
+    p, win, grid = junction_window()
+    a = registry.create("aligner", "orb").align(render_query(win, p), win, grid, Candidate(grid.cell_of(p.xy), 1.0))
+    assert not a.ok and a.inliers == 4 and a.confidence == 0.0
+    assert "4 RANSAC inliers (< min_inliers 6)" in a.reason
