@@ -469,3 +469,14 @@ def test_the_shared_peak_and_position_helpers_by_hand():
     cells = C.cell_pool(surface, pos)
     np.testing.assert_array_equal(cells, [[6.0, 8.0, 9.0], [11.0, 13.0, 14.0]])
     assert list(C.top_cells(cells, surface, pos, 2)) == [((1, 2), (2, 4)), ((1, 1), (2, 3))]
+
+
+def test_the_combined_score_is_the_weighted_mean_of_the_active_channels():
+    """NC07: channels the query did not observe are left out of the mean (their NCC is not computed, left 0):
+    0.8 on the one active channel of two is 0.8, not 0.4; weights 3 and 1 on two active ones give 0.65."""
+    from bevclassic.ncc import combine
+
+    ncc = np.array([0.8, 0.0, 0.2], np.float32).reshape(1, 3, 1, 1)
+    assert combine(ncc, np.array([1.0, 1.0, 0.0]), np.array([True, False, False]))[0, 0, 0] == pytest.approx(0.8)
+    assert combine(ncc, np.array([3.0, 2.0, 1.0]), np.array([True, False, True]))[0, 0, 0] == pytest.approx(0.65)
+    assert combine(ncc, np.ones(3), np.zeros(3, bool)).shape == (1, 1, 1)
