@@ -313,3 +313,28 @@ def test_a_feature_fit_with_fewer_than_min_inliers_is_declined(monkeypatch):
     a = registry.create("aligner", "orb").align(render_query(win, p), win, grid, Candidate(grid.cell_of(p.xy), 1.0))
     assert not a.ok and a.inliers == 4 and a.confidence == 0.0
     assert "4 RANSAC inliers (< min_inliers 6)" in a.reason
+
+
+def test_map_keypoints_are_detected_only_on_the_known_map(monkeypatch):
+    """FEA10: the map canvas around a corner cell's block reaches 60 m past the window, where the map is
+    unknown (filled with class means); the detector's mask there is 0, so the border between known and unknown
+    gives no keypoints to match."""
+    from bevclassic import registry
+    from bevclassic.alignment import features
+    from bevclassic.raster import render_query
+
+    from conftest import junction_window
+
+    masks = []
+    real = features.FeatureAligner.detect
+
+    def spy(self, image, mask):
+        masks.append(np.asarray(mask).copy())
+        return real(self, image, mask)
+
+    monkeypatch.setattr(features.FeatureAligner, "detect", spy)
+    p, win, grid = junction_window()
+    registry.create("aligner", "orb").align(render_query(win, p), win, grid, Candidate((0, 0), 1.0))
+    _, map_mask = masks
+    # 0.5 m px: the 60 m margin west and north of cell (0, 0) is ~120 px of unknown map
+    assert map_mask[:100, :].max() == 0 and map_mask[:, :100].max() == 0 and map_mask.max() > 0
