@@ -338,3 +338,21 @@ def test_map_keypoints_are_detected_only_on_the_known_map(monkeypatch):
     _, map_mask = masks
     # 0.5 m px: the 60 m margin west and north of cell (0, 0) is ~120 px of unknown map
     assert map_mask[:100, :].max() == 0 and map_mask[:, :100].max() == 0 and map_mask.max() > 0
+
+
+def test_the_centre_variance_is_the_exact_one_at_the_centre_placement():
+    """NC11: ``joint_ncc_centre_var`` takes the map variance at the search window's centre (row oh // 2, column
+    ow // 2): there its score equals the exact joint NCC's, also on a canvas that is not square (31 x 51
+    placements), where a row taken from the column index reads another patch."""
+    from bevclassic.ncc import MapSpectrum, joint_ncc, joint_ncc_centre_var
+
+    rng = np.random.default_rng(5)
+    layers = (rng.random((2, 40, 60)) > 0.6).astype(np.float32)
+    templates = (rng.random((1, 2, 10, 10)) > 0.5).astype(np.float32)
+    masks = np.ones((1, 10, 10), np.float32)
+    spec = MapSpectrum(layers, (10, 10))
+    oh, ow = spec.out_shape
+    assert (oh, ow) == (31, 51)
+    exact = joint_ncc(spec, templates, masks)
+    centre = joint_ncc_centre_var(spec, templates, masks, (oh // 2, ow // 2))
+    assert centre[0, oh // 2, ow // 2] == pytest.approx(float(exact[0, oh // 2, ow // 2]), abs=1e-5)
