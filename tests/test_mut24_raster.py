@@ -175,3 +175,26 @@ def test_rasterized_areas_and_lines_cover_the_pixels_their_shapes_do():
     assert extent("walkway") == (20, (20, 39, 40, 40))
     assert extent("divider") == (240, (8, 11, 0, 59))
     assert extent("stop_line") == (120, (3, 4, 0, 59))
+
+
+def test_a_vector_query_is_unknown_past_the_map_s_extent():
+    """VRA15-VRA17: a query drawn from a 100 m x 50 m vector map at x = 95 (facing east) is unknown where its
+    pixels lie east of x = 100 or outside y 0..50, and known elsewhere, turned corners included."""
+    import math
+
+    from bevclassic.geometry import MapFrame, Pose2D
+    from bevclassic.vector.model import VectorMap, make_area
+    from bevclassic.vector.rasterize import render_vector_query
+
+    road = make_area([(0, 20), (100, 20), (100, 30), (0, 30)], id="r", cls="drivable_area")
+    edge = make_area([(0, 0), (1, 0), (1, 50), (0, 50)], id="e", cls="walkway")  # the map's extent: 0..100 x 0..50
+    vm = VectorMap((road, edge, make_area([(99, 49), (100, 49), (100, 50), (99, 50)], id="c", cls="walkway")))
+    assert vm.bounds == (0.0, 0.0, 100.0, 50.0)
+    frame = EgoFrame((40, 40), 0.5)
+    for yaw in (0.0, math.radians(30.0)):
+        pose = Pose2D(95.0, 25.0, yaw)
+        q = render_vector_query(vm, pose, frame)
+        world = pose.transform(frame.pixel_centers_ego().reshape(-1, 2)).reshape(frame.shape + (2,))
+        inside = (world[..., 0] <= 100.0) & (world[..., 1] >= 0.0) & (world[..., 1] <= 50.0)
+        assert (~inside).sum() > 100
+        np.testing.assert_array_equal(q.valid, inside)
