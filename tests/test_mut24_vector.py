@@ -165,3 +165,15 @@ def test_av2_empty_tables_an_empty_map_is_an_error_an_empty_layer_a_note(tmp_pat
     p.write_text(json.dumps({"drivable_areas": {}, "lane_segments": {}}))
     with pytest.raises(InputError, match="key 'drivable_areas'.*layer is present but empty"):
         read_vector_map(p)
+
+
+def test_geojson_in_us_survey_feet_is_scaled_to_metres(tmp_path):
+    """GJ05: a projected CRS whose unit is the US survey foot (State Plane, EPSG:2263) is scaled to metres:
+    1000 ft is 304.8006 m, and the frame says the factor."""
+    p = _geojson(tmp_path, [_feature("divider", "LineString", [[1000.0, 2000.0], [2000.0, 2000.0]])],
+                 crs={"type": "name", "properties": {"name": "EPSG:2263"}})
+    vm = read_vector_map(p)
+    (f,) = vm.of_class("divider")
+    assert f.geometry.length == pytest.approx(1200 / 3937 * 1000, rel=1e-9)
+    assert np.asarray(f.geometry.coords)[0] == pytest.approx([1200 / 3937 * 1000, 1200 / 3937 * 2000])
+    assert any("scaled to metres" in n for n in vm.notes)
