@@ -356,3 +356,19 @@ def test_the_centre_variance_is_the_exact_one_at_the_centre_placement():
     exact = joint_ncc(spec, templates, masks)
     centre = joint_ncc_centre_var(spec, templates, masks, (oh // 2, ow // 2))
     assert centre[0, oh // 2, ow // 2] == pytest.approx(float(exact[0, oh // 2, ow // 2]), abs=1e-5)
+
+
+def test_a_placement_is_scored_over_the_whole_query():
+    """NC13: ``placement_ncc`` draws the window round the pose wide enough for the query at any heading (half
+    its diagonal): a 40 m query on a 32 m wide road sees both road edges and scores 1 at its own pose; a canvas
+    of a quarter diagonal (14 m) would hold only road, a constant map, and score 0."""
+    from bevclassic.geometry import EgoFrame, Pose2D
+    from bevclassic.ncc import placement_ncc
+    from bevclassic.raster import render_query
+
+    lay = np.zeros((1, 200, 200), bool)
+    lay[0, 68:132, :] = True  # y 34..66: a road 32 m wide along x
+    m = MapRaster(lay, ("a",), MapFrame((0.0, 0.0, 100.0, 100.0), 0.5))
+    pose = Pose2D(50.0, 50.0, 0.0)
+    q = render_query(m, pose, EgoFrame((80, 80), 0.5))
+    assert placement_ncc(q, m, pose) == pytest.approx(1.0)
