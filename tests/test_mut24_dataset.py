@@ -299,3 +299,25 @@ def test_a_lidar_sweep_more_than_250_m_off_is_named_as_a_world_pose():
     assert far is not None and "300 m from the current ego frame" in far
     assert _sweep_out_of_reach({"rel_pose": {"x": 200.0, "y": 100.0, "yaw": 0.0}}) is None
     assert _sweep_out_of_reach({"rel_pose": {"x": "far", "y": 0.0}}) is None
+
+
+def test_a_cache_holding_exactly_its_cap_keeps_every_index(tmp_path):
+    """MI04: the cache is pruned "until the rest hold at most max_bytes": two index files of equal size under a cap
+    of exactly their total both stay; one byte less and the least recently used goes."""
+    import os
+
+    from bevclassic import mapindex as MI
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    from test_retrieval import toy_town
+
+    index = PyramidRetriever().prepare_map(toy_town(seed=5, size_m=200.0))
+    folder = tmp_path / "cache"
+    files = []
+    for i in range(2):
+        key = f"{i:x}" * 64
+        files.append(MI.save_index(MI.cache_file(folder, f"maps/town{i}.png", key), index, key[:64]))
+        os.utime(files[-1], (1.0e9 + 100 * i, 1.0e9 + 100 * i))
+    total = sum(f.stat().st_size for f in files)
+    assert MI.prune_cache(folder, max_bytes=total) == [] and all(f.exists() for f in files)
+    assert MI.prune_cache(folder, max_bytes=total - 1) == [files[0]] and files[1].exists()
