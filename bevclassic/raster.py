@@ -196,7 +196,7 @@ class BEVRaster:
         return BEVRaster(out, tuple(classes), self.frame, self.valid)
 
     def resampled(self, resolution: float, shape: tuple[int, int] | None = None) -> "BEVRaster":
-        """The same ego area at another resolution (linear for layers, a half-covered pixel is valid),
+        """The same ego area at another resolution (linear for layers; a pixel more than half observed is valid),
         or, with ``shape``, the ego-centred ``shape`` at ``resolution``. ValueError when ``shape`` is
         not given and the extent is not a whole number of ``resolution`` pixels (see ``EgoFrame.at``)."""
         if shape is None:
