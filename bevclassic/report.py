@@ -374,8 +374,8 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     """What makes the rows of :func:`compare_table` not a paired comparison: runs of different
     datasets (config.json's ``dataset``), or of one dataset with different samples (``limit``); and
     runs on different grids (metrics.json's ``grid``, cells of another size); runs changed from their preset
-    (``preset_changes``) or scoring another tool's lines (``foreign_lines``); and runs whose p_2m is not
-    calibrated (metrics.json's ``p_2m_uncalibrated``)."""
+    (``preset_changes``) or scoring another tool's lines (``foreign_lines``); runs where only some scored samples
+    carry a p_2m; and runs whose p_2m is not calibrated (metrics.json's ``p_2m_uncalibrated``)."""
     # by position, not by name: two runs of one name (runs/a/fast, runs/b/fast) were one entry, and a
     # --limit run beside a full one went without the note
     by_ds: dict[str, list[tuple[str, object, object]]] = {}
@@ -410,6 +410,15 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
     if taken:  # the preset column names the config of the lines eval localized, not of these
         notes.append(f"lines another tool wrote are scored in {', '.join(taken)}: the preset column does not name "
                      f"what wrote them")
+    part = []
+    for name, m, _ in runs:  # lines of another tool without p_2m beside this one's: ECE over some, coverage over all
+        o = (m.get("splits") or {}).get("overall") or {}
+        it, n = o.get("integrity") or {}, o.get("n")
+        if isinstance(n, int) and isinstance(it.get("n_with_p"), int) and 0 < it["n_with_p"] < n:
+            part.append(f"{name} ({it['n_with_p']} of {n})")
+    if part:
+        notes.append(f"only some scored samples carry a p_2m in {', '.join(part)}: its ECE is over those, its "
+                     f"coverage over all of them")
     raw = [name for name, m, _ in runs if m.get("p_2m_uncalibrated")]
     if raw:  # their ECE and coverage describe a score the p_2m tables were not fitted for
         notes.append(f"the p_2m of {', '.join(raw)} is not calibrated (its aligner lacks the evidence the tables "

@@ -94,3 +94,17 @@ def test_report_says_how_many_declined_samples_its_integrity_counts():
     text = "\n".join(_integrity_lines(_integrity_metrics(12, 9)))
     assert "3 of 12 samples were declined" in text
     assert "declined" not in "\n".join(_integrity_lines(_integrity_metrics(12, 12)))
+
+
+def test_compare_notes_say_when_a_runs_p_2m_covers_only_some_samples():
+    # probe24: a run of 12 lines, 6 with p_2m, showed ECE over 6 and coverage over 12 beside full runs, unsaid
+    from bevclassic.report import compare_notes
+
+    def run(n_with_p):
+        return {"splits": {"overall": {"n": 12, "integrity": {"n_with_p": n_with_p}}}}
+
+    notes = compare_notes([("full", run(12), {"dataset": "d"}), ("mix", run(6), {"dataset": "d"})])
+    assert [n for n in notes if "only some" in n] == [
+        "only some scored samples carry a p_2m in mix (6 of 12): its ECE is over those, its coverage over all of them"]
+    assert not [n for n in compare_notes([("a", run(12), {"dataset": "d"}), ("b", run(12), {"dataset": "d"})])
+                if "only some" in n]
