@@ -509,7 +509,9 @@ class MapIndexStore:
         index = None
         if path.is_file():
             try:
-                index, self.last = read_index(path, retriever, key), "loaded"
+                # its bytes checked whole once (0.04 s for 60 MB, ~1 s for a 25 km2 city's): memory-mapped, a
+                # member changed on disk would otherwise go into poses unseen
+                index, self.last = read_index(path, retriever, key, verify=True), "loaded"
             except InputError:
                 index = None  # stale or corrupt: rebuilt and replaced below
         built = None
@@ -524,7 +526,7 @@ class MapIndexStore:
                 index, self.last = built, "built-unsaved"
         if index is None:
             index, self.last = build_and_save(path, retriever, key, lambda: dataset.load_map(map_rel, sample=sample),
-                                              built=built, unsaved_ok=True,
+                                              built=built, unsaved_ok=True, verify=True,
                                               about=index_about(dataset.path(map_rel), retriever))
             if self.last == "built":
                 prune_cache(folder, keep=(path,), max_bytes=cap)

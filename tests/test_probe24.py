@@ -287,7 +287,8 @@ def test_eval_and_eval_compare_say_when_cpu_per_query_holds_an_index_build(tmp_p
     second = capsys.readouterr().out
     m1, m2 = (json.loads((tmp_path / r / "metrics.json").read_text()) for r in ("first", "second"))
     index1, index2 = (m["timing"]["stage_mean_ms"]["index"] for m in (m1, m2))
-    assert index1 > 10 * index2  # the first built the map's index, the second read it from the cache
+    # the first built the map's index, the second read it from the cache (and checked its bytes: 0.02 s here)
+    assert index1 > 3 * index2, (index1, index2)
     line1 = next(ln for ln in first.splitlines() if "CPU per query" in ln)
     line2 = next(ln for ln in second.splitlines() if "CPU per query" in ln)
     assert f"(with building map indexes, once per map: {index1:.0f} ms a query of wall time)" in line1, line1

@@ -108,3 +108,31 @@ def test_compare_notes_say_when_a_runs_p_2m_covers_only_some_samples():
         "only some scored samples carry a p_2m in mix (6 of 12): its ECE is over those, its coverage over all of them"]
     assert not [n for n in compare_notes([("a", run(12), {"dataset": "d"}), ("b", run(12), {"dataset": "d"})])
                 if "only some" in n]
+
+
+def test_eval_rebuilds_a_cached_map_index_whose_bytes_changed_on_disk(tmp_path):
+    # probe24 left it: `bevclassic index` checked the CRCs, a Localizer memory-mapped the changed bytes unseen
+    import zipfile
+
+    from bevclassic.cli import main as cli_main
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--level", "clean",
+                     "--town-size", "600", "-q"]) == 0
+    ds = Dataset(tmp_path / "d")
+    s = ds.samples[0]
+    clean = Localizer(resolve("fast")[1]).localize_sample(ds, s)
+    (npz,) = (tmp_path / "d" / ".cache" / "index").glob("*.npz")
+    good = npz.read_bytes()
+    with zipfile.ZipFile(npz) as z:  # the middle of the finest level's array
+        info = z.getinfo("final.npy")
+        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + info.file_size // 2
+    raw = bytearray(good)
+    raw[at:at + 4096] = bytes(b ^ 0xFF for b in raw[at:at + 4096])
+    npz.write_bytes(bytes(raw))
+    loc = Localizer(resolve("fast")[1])
+    again = loc.localize_sample(ds, s)
+    assert loc._cache.maps.last == "built"  # was "loaded"
+    assert npz.read_bytes() == good
+    assert (again.pose.x, again.pose.y, again.pose.yaw) == (clean.pose.x, clean.pose.y, clean.pose.yaw)
