@@ -428,17 +428,21 @@ def compare_notes(runs: Sequence[tuple[str, dict, dict]]) -> list[str]:
 
 #: the share of a run's CPU per query its map-index builds may take before eval and eval-compare say so
 INDEX_SHARE_NOTED = 0.05
+#: ... and at least this many ms a query: a cached index's CRC check (0.04 s for 60 MB, once per process and map)
+#: spread over a few samples is not the build the note is about
+INDEX_MS_NOTED = 20.0
 
 
 def index_build_ms(m: dict) -> float | None:
     """The mean ms per query a run spent building map indexes (metrics.json ``timing.stage_mean_ms.index``: the
-    first query of a map builds its index, the next ones view it), when that is at least
-    :data:`INDEX_SHARE_NOTED` of its CPU per query; else None (an index read from the cache costs ~1 ms)."""
+    first query of a map builds its index, or checks the cached file's bytes, the next ones view it), when that
+    is at least :data:`INDEX_SHARE_NOTED` of its CPU per query and :data:`INDEX_MS_NOTED`; else None (an index
+    read from the cache costs a few ms)."""
     timing = m.get("timing") or {}
     cpu, index = timing.get("mean_cpu_ms"), (timing.get("stage_mean_ms") or {}).get("index")
     if not (is_finite_number(cpu) and is_finite_number(index)) or cpu <= 0:
         return None
-    return float(index) if index >= INDEX_SHARE_NOTED * cpu else None
+    return float(index) if index >= max(INDEX_SHARE_NOTED * cpu, INDEX_MS_NOTED) else None
 
 
 def _covered(m: dict) -> int | None:

@@ -278,7 +278,9 @@ def test_localize_lines_up_its_decision_with_the_other_values(tmp_path, capsys, 
 # --- a run's CPU per query that holds its map index's build is said to hold it --------------------------
 def test_eval_and_eval_compare_say_when_cpu_per_query_holds_an_index_build(tmp_path, capsys):
     d = tmp_path / "d"
-    assert cli_main(["synth", "--out", str(d), "--samples", "3", "--seed", "3", "--level", "clean",
+    # 6 samples: the second run's CRC check of the cached index (~25 ms on a loaded machine) stays below the
+    # note's 20 ms a query, the first run's build (~0.7 s) above it
+    assert cli_main(["synth", "--out", str(d), "--samples", "6", "--seed", "3", "--level", "clean",
                      "--town-size", "600", "-q"]) == 0
     capsys.readouterr()
     assert cli_main(["eval", str(d), "--out", str(tmp_path / "first"), "--no-plots", "-q"]) == 0
