@@ -201,9 +201,10 @@ def _integrity_lines(metrics: Mapping, pictures: Sequence[str] = ()) -> list[str
     overall = metrics["splits"]["overall"]
     declined = overall["n"] - overall["n_ok"]
     if declined:  # a declined line's p_2m is 0 and it is wrong: right by the definitions, and no word on the poses
-        lines += ["", f"{declined} of {overall['n']} samples were declined (no pose, p_2m 0): each counts as a "
-                  "sure miss that was right to be sure, so they lower the ECE and the Brier score without saying "
-                  "anything about how far the written poses can be trusted."]
+        lines += ["", f"{declined} of {overall['n']} samples have no pose (declined, or not predicted). A declined "
+                  "one carries p_2m 0 and counts as a sure miss that was right to be sure: such samples lower the "
+                  "ECE and the Brier score without saying anything about how far the written poses can be "
+                  "trusted."]
     lines += ["", f"Hypotheses: {o['with_hypotheses']} samples carry runners-up; for "
               f"{o['misses_in_hypotheses']} samples whose pose is more than 2 m off, one of the "
               "hypotheses is within 2 m of the truth."]

@@ -90,10 +90,10 @@ def test_report_says_how_many_declined_samples_its_integrity_counts():
     from bevclassic.report import _integrity_lines
 
     text = "\n".join(_integrity_lines(_integrity_metrics(12, 0)))
-    assert "12 of 12 samples were declined" in text
+    assert "12 of 12 samples have no pose (declined" in text
     text = "\n".join(_integrity_lines(_integrity_metrics(12, 9)))
-    assert "3 of 12 samples were declined" in text
-    assert "declined" not in "\n".join(_integrity_lines(_integrity_metrics(12, 12)))
+    assert "3 of 12 samples have no pose (declined" in text
+    assert "no pose" not in "\n".join(_integrity_lines(_integrity_metrics(12, 12)))
 
 
 def test_compare_notes_say_when_a_runs_p_2m_covers_only_some_samples():
