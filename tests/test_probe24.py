@@ -180,20 +180,26 @@ def test_map_render_bad_window_or_resolution_exits_2(tmp_path, capsys, args, wor
 
 
 # --- bevclassic index says "up to date" only of an index whose bytes check out -------------------------
-def test_index_rebuilds_a_cached_index_whose_bytes_changed_on_disk(tmp_path, capsys):
+def flip_index_bytes(npz, n: int = 64, member: str = "final.npy") -> bytes:
+    """Invert ``n`` bytes in the middle of a map index file's ``member`` (a stored .npy); the file's bytes before."""
     import zipfile
 
+    good = npz.read_bytes()
+    with zipfile.ZipFile(npz) as z:
+        info = z.getinfo(member)
+        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + info.file_size // 2
+    raw = bytearray(good)
+    raw[at:at + n] = bytes(b ^ 0xFF for b in raw[at:at + n])
+    npz.write_bytes(bytes(raw))
+    return good
+
+
+def test_index_rebuilds_a_cached_index_whose_bytes_changed_on_disk(tmp_path, capsys):
     assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--level", "clean",
                      "--town-size", "600", "-q"]) == 0
     assert cli_main(["index", str(tmp_path / "d")]) == 0
     (npz,) = (tmp_path / "d" / ".cache" / "index").glob("*.npz")
-    good = npz.read_bytes()
-    with zipfile.ZipFile(npz) as z:  # the middle of the finest level's array
-        info = z.getinfo("final.npy")
-        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + info.file_size // 2
-    raw = bytearray(good)
-    raw[at:at + 64] = bytes(b ^ 0xFF for b in raw[at:at + 64])
-    npz.write_bytes(bytes(raw))
+    good = flip_index_bytes(npz)  # the middle of the finest level's array
     capsys.readouterr()
     assert cli_main(["index", str(tmp_path / "d")]) == 0
     out, err = capsys.readouterr()

@@ -112,7 +112,7 @@ def test_compare_notes_say_when_a_runs_p_2m_covers_only_some_samples():
 
 def test_eval_rebuilds_a_cached_map_index_whose_bytes_changed_on_disk(tmp_path):
     # probe24 left it: `bevclassic index` checked the CRCs, a Localizer memory-mapped the changed bytes unseen
-    import zipfile
+    from test_probe24 import flip_index_bytes
 
     from bevclassic.cli import main as cli_main
     from bevclassic.localizer import Localizer
@@ -124,13 +124,7 @@ def test_eval_rebuilds_a_cached_map_index_whose_bytes_changed_on_disk(tmp_path):
     s = ds.samples[0]
     clean = Localizer(resolve("fast")[1]).localize_sample(ds, s)
     (npz,) = (tmp_path / "d" / ".cache" / "index").glob("*.npz")
-    good = npz.read_bytes()
-    with zipfile.ZipFile(npz) as z:  # the middle of the finest level's array
-        info = z.getinfo("final.npy")
-        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + info.file_size // 2
-    raw = bytearray(good)
-    raw[at:at + 4096] = bytes(b ^ 0xFF for b in raw[at:at + 4096])
-    npz.write_bytes(bytes(raw))
+    good = flip_index_bytes(npz, 4096)  # the middle of the finest level's array
     loc = Localizer(resolve("fast")[1])
     again = loc.localize_sample(ds, s)
     assert loc._cache.maps.last == "built"  # was "loaded"
