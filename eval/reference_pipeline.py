@@ -12,8 +12,8 @@ search (bevclassic only reads the dataset and converts pixels to metres):
   (drivable_area, walkway, carpark_area) and the marking classes (ped_crossing,
   stop_line, divider), each a 3-channel image (OpenCV's limit is 4); a group the query
   did not see is left out;
-* the query and the window are block-averaged to each level's resolution (``cv2.resize``, ``INTER_AREA``) before
-  the query is turned;
+* the query and the window are block-averaged to each level's resolution (``bevclassic.raster.downsample``)
+  before the query is turned;
 * coarse: the whole window at 4 m/px, every 10 deg; the best 8 placements at least 20 m apart
   are re-scored at 2 m/px over +-8 m and +-10 deg, and the best one's cell is the retrieval answer;
 * fine, locally from the coarse pose: 1 m/px over +-8 m and +-10 deg (2.5 deg steps), then
@@ -56,18 +56,13 @@ COARSE_REFINE = (2.0, 8.0, 10.0, 2.5)
 FINE = ((1.0, 8.0, 10.0, 2.5), (0.5, 1.5, 1.5, 0.5))
 
 
-def _area_mean(layers: np.ndarray, factor: int) -> np.ndarray:
-    """(C, H, W) float32 -> block means over ``factor`` x ``factor`` pixels (H, W cut to multiples of it)."""
-    import cv2
+def _block_means(layers: np.ndarray, factor: int) -> np.ndarray:
+    """(C, H, W) -> means over ``factor`` x ``factor`` blocks, H and W cut to multiples of it
+    (:func:`bevclassic.raster.downsample`)."""
+    from bevclassic.raster import downsample
 
-    if factor <= 1:
-        return layers
-    c, h, w = layers.shape
-    hh, ww = h // factor, w // factor
-    out = np.empty((c, hh, ww), np.float32)
-    for k in range(c):
-        out[k] = cv2.resize(layers[k, :hh * factor, :ww * factor], (ww, hh), interpolation=cv2.INTER_AREA)
-    return out
+    h, w = (n // factor * factor for n in layers.shape[-2:])
+    return downsample(layers[..., :h, :w], factor)
 
 
 class _Window:
@@ -86,8 +81,7 @@ class _Window:
             x, y, half = around
             c0, c1 = max(0, math.floor((x - half - x0) / res)), min(cols, math.ceil((x + half - x0) / res))
             r0, r1 = max(0, math.floor((y1 - y - half) / res)), min(rows, math.ceil((y1 - y + half) / res))
-        lay = _area_mean(window.layers[:, r0 * factor:r1 * factor, c0 * factor:c1 * factor].astype(np.float32),
-                         factor)
+        lay = _block_means(window.layers[:, r0 * factor:r1 * factor, c0 * factor:c1 * factor], factor)
         self.pad = int(math.ceil(pad_m / res))
         p = self.pad * res
         self.frame = MapFrame((x0 + c0 * res - p, y1 - r1 * res - p, x0 + c1 * res + p, y1 - r0 * res + p), res)
@@ -117,8 +111,8 @@ class _Query:
         if res not in self._at:
             q = self.query
             factor = max(1, int(round(res / q.frame.resolution)))
-            lay = _area_mean(q.layers.astype(np.float32), factor)
-            valid = _area_mean(q.valid[None].astype(np.float32), factor)[0]
+            lay = _block_means(q.layers, factor)
+            valid = _block_means(q.valid[None], factor)[0]
             self._at[res] = (lay, valid, EgoFrame(lay.shape[1:], q.frame.resolution * factor))
         return self._at[res]
 
