@@ -230,6 +230,8 @@ def localize_reference(query, window, grid):
 def _local(query: _Query, win: _Window, res: float, x: float, y: float, yaw_deg: float, reach_m: float, span_deg: float,
            step_deg: float) -> tuple[float, float, float, float]:
     """(score, x, y, heading deg) of the best placement within +-reach_m and +-span_deg of (x, y, yaw_deg)."""
+    from bevclassic.retrieval._common import peak_offset
+
     size = _size(query.query, res)
     r = int(math.ceil(reach_m / res))
     u, v = win.frame.to_pixel(np.array([x, y]))
@@ -244,15 +246,9 @@ def _local(query: _Query, win: _Window, res: float, x: float, y: float, yaw_deg:
         if s[a, b] > found[0]:
             found = (float(s[a, b]), float(yd), (s, a, b))
     score, yd, (s, a, b) = found
-    da = _parabola(s[a - 1, b], s[a, b], s[a + 1, b]) if 0 < a < s.shape[0] - 1 else 0.0
-    db = _parabola(s[a, b - 1], s[a, b], s[a, b + 1]) if 0 < b < s.shape[1] - 1 else 0.0
+    da, db = peak_offset(s, a, b)
     x, y = win.frame.to_world(np.array([left + b + db + size / 2, top + a + da + size / 2]))
     return score, float(x), float(y), yd % 360.0
-
-
-def _parabola(l: float, c: float, r: float) -> float:
-    den = l - 2 * c + r
-    return 0.0 if den >= 0 else float(np.clip(0.5 * (l - r) / den, -0.5, 0.5))
 
 
 #: the folder of each pipeline's predictions under --predictions
