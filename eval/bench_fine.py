@@ -301,16 +301,21 @@ def cpu_per_query(datasets, configs: list[dict], *, limit: int | None) -> list[f
     return [1000.0 * t / max(n, 1) for t in total]
 
 
-#: synthetic datasets are grouped by level (the folder name's first word); the others are maps
+#: synthetic datasets are grouped by level (the folder name's first word, e.g. ``noisy`` or ``clean48``, a clean
+#: query cut to 48 m); the others are maps
 SYNTHETIC_LEVELS = ("clean", "noisy", "hard")
+
+
+def _is_synthetic(group: str) -> bool:
+    return group.rstrip("0123456789") in SYNTHETIC_LEVELS
 
 
 def _groups(recs: list[dict]) -> list[tuple[str, Callable[[dict], bool]]]:
     """(name, record filter) of each dataset group, and of all real maps together."""
     names = sorted({r["dataset"].split("_")[0] for r in recs})
     groups = [(g, lambda r, g=g: r["dataset"].split("_")[0] == g) for g in names]
-    if sum(g not in SYNTHETIC_LEVELS for g in names) > 1:
-        groups.append(("real maps (all)", lambda r: r["dataset"].split("_")[0] not in SYNTHETIC_LEVELS))
+    if sum(not _is_synthetic(g) for g in names) > 1:
+        groups.append(("real maps (all)", lambda r: not _is_synthetic(r["dataset"].split("_")[0])))
     return groups
 
 
