@@ -11,6 +11,7 @@ BEV is built (the paper's multi-frame input). The front end is
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,6 +102,8 @@ class LidarSegmenter:
     def __init__(self, config: "LidarSegmenter.Config"):
         self.config = config
         self.frame = EgoFrame.square(config.size_m, config.resolution)
+        # inputs -> the sweeps :meth:`read` placed in its cloud (ICP leaves out a sweep it cannot place)
+        self._placed: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         from ..raster import check_raster_size
 
         # per-cell statistics, masks and the float layers of the BEV at once
@@ -120,9 +123,21 @@ class LidarSegmenter:
         check_raster_size((ground.plane_iterations, 3), 4, 8.0, key="segmenter.options.bev.ground.plane_iterations",
                           what=f"ground-plane RANSAC of {ground.plane_iterations} iterations")
 
+    def __getstate__(self):  # a weak mapping does not pickle (a stage sent to a worker process)
+        return {k: v for k, v in self.__dict__.items() if k != "_placed"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._placed = weakref.WeakKeyDictionary()
+
     def frames_fused(self, inputs: SensorInput) -> int:
-        """Sweeps :meth:`read` accumulates for this sample: its own and up to ``max_history`` of its
-        ``sensors.lidar_history`` (the localizer reports them as the frames the BEV fused)."""
+        """Sweeps in the cloud :meth:`read` accumulated for this sample (the localizer reports them as the
+        frames the BEV fused): its own and those of up to ``max_history`` of its ``sensors.lidar_history``
+        that have a ``rel_pose`` or that ICP placed (a sweep it cannot place is left out of the cloud). Before
+        :meth:`read` of these inputs, the sweeps it would read."""
+        placed = self._placed.get(inputs)
+        if placed is not None:
+            return placed
         hist = (inputs.sensors or {}).get("lidar_history") or []
         return 1 + min(len(hist) if isinstance(hist, list) else 0, self.config.max_history)
 
@@ -131,7 +146,9 @@ class LidarSegmenter:
         from ..lidar.accumulate import accumulate
 
         sweeps = load_sweeps(inputs.sensors, inputs.root, max_history=self.config.max_history)
-        return accumulate(sweeps) if len(sweeps) > 1 else sweeps[0][0]
+        cloud = accumulate(sweeps) if len(sweeps) > 1 else sweeps[0][0]
+        self._placed[inputs] = len(cloud.sweep_poses) if len(sweeps) > 1 else 1
+        return cloud
 
     def build(self, inputs: SensorInput, *, cloud: PointCloud | None = None) -> LidarBEV:
         """The full front-end output (raster, per-cell statistics, ground, barriers), from
