@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from bevclassic.cli import main as cli_main
+from bevclassic.errors import InputError
 
 
 # --- a lidar BEV's sweep count is the sweeps placed, not the sweeps listed -------------------------------
@@ -58,3 +59,34 @@ def test_bev_says_the_sweeps_its_cloud_holds(tmp_path, capsys):
     first = capsys.readouterr().out.splitlines()[0]
     assert " points, " in first and "sweeps" not in first, first  # was "4800 points of 3 sweeps"
     assert json.loads((tmp_path / "b" / "bev.json").read_text())["sweeps"] == 1
+
+
+# --- an .osm.bz2 is decompressed once ---------------------------------------------------------------------
+def test_an_osm_bz2_is_decompressed_once(tmp_path, monkeypatch):
+    """The lead's left-over (probe24): the deletion scan decompressed a .osm.bz2 and libosmium twice more (its
+    areas' pass, then the elements'): 40 % of the CPU of reading a 38 MB XML. Now one decompression into a
+    temporary .osm that both read; the map, and an error's file and line, are those of the .bz2."""
+    pytest.importorskip("osmium")
+    import bz2
+
+    from bevclassic.vector import osm, read_vector_map
+    from test_probe24 import _josm
+
+    plain, packed = tmp_path / "town.osm", tmp_path / "town.osm.bz2"
+    plain.write_bytes(_josm())
+    packed.write_bytes(bz2.compress(_josm()))
+    opened, given = [], []
+    real_open, real_file = bz2.open, osm._osmium_file
+    monkeypatch.setattr(bz2, "open", lambda *a, **k: opened.append(a[0]) or real_open(*a, **k))
+    monkeypatch.setattr(osm, "_osmium_file", lambda o, p: given.append(p) or real_file(o, p))
+    a, b = read_vector_map(plain), read_vector_map(packed)
+    assert opened == [packed]  # Python's one pass
+    assert given[0] == plain and not given[1].name.endswith(".bz2")  # libosmium read the decompressed copy
+    assert not given[1].exists()  # removed after
+    assert [f.id for f in b.features] == [f.id for f in a.features] and b.source == str(packed)
+    for fa, fb in zip(a.features, b.features):
+        assert fa.geometry.equals_exact(fb.geometry, 0.0)
+    packed.write_bytes(bz2.compress(_josm(lat3="abc")))  # libosmium's refusal, named in the .bz2
+    with pytest.raises(InputError) as e:
+        read_vector_map(packed)
+    assert e.value.file == str(packed) and e.value.line == 5 and e.value.key == "node 3.lat", e.value

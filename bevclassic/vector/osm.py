@@ -76,6 +76,7 @@ holds only the coordinates of the ways and areas that are drawn, as numpy arrays
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 from pathlib import Path
@@ -129,32 +130,58 @@ _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
 _EXPONENT_COORD = re.compile(rb"\b(lat|lon)\s*=\s*[\"']([-+.\d]*[eE][-+]?\d*)[\"']")
 
 
-def _editor_deleted(path: Path) -> dict[str, set[int]]:
+def _editor_deleted(path: Path, xml: Path) -> dict[str, set[int]]:
     """Ids of the elements an editor marked deleted in an ``.osm`` XML, plain or compressed (JOSM saves a
     deletion not yet uploaded as ``action='delete'``, the element still in the file with its nodes and tags;
-    libosmium does not read that attribute). Streams the file; a ``.pbf`` holds no such marks. The same pass
-    refuses a coordinate written with an exponent that is out of range (:data:`_EXPONENT_COORD`), naming its
-    line (a ``.pbf`` stores whole numbers)."""
+    libosmium does not read that attribute). Streams the file ``xml`` (``path`` or its decompressed copy,
+    :func:`_readable_xml`); a ``.pbf`` holds no such marks. The same pass refuses a coordinate written with an
+    exponent that is out of range (:data:`_EXPONENT_COORD`), naming ``path`` and the line (a ``.pbf`` stores
+    whole numbers)."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
-    opener = _xml_opener(path)
+    opener = _xml_opener(xml)
     if opener is None:
         return out
     try:
         # a tag cut by a window's edge is found whole in the next (the windows overlap by 4 KiB); one
         # found twice is one id
-        for text in byte_windows(path, overlap=4096, opener=opener):
+        for text in byte_windows(xml, overlap=4096, opener=opener):
             for m in (_DELETE_TAG.finditer(text) if b"delete" in text else ()):  # the test alone: ~10x faster
                 i = _ID_ATTR.search(m.group(0))
                 if i:
                     out[m.group(1).decode()].add(int(i.group(1)))
             for m in (_EXPONENT_COORD.finditer(text) if _digit_then_e(text) else ()):
-                _check_exponent(path, m.group(1).decode(), m.group(2).decode())
+                _check_exponent(path, xml, m.group(1).decode(), m.group(2).decode())
     except (OSError, EOFError, ValueError) as e:
         if opener is open or isinstance(e, InputError):
             raise
         # a compressed file cut short or not compressed at all: libosmium's own message names it (zlib
         # even reads plain XML behind a .gz name, which Python's gzip refuses)
     return out
+
+
+@contextlib.contextmanager
+def _readable_xml(path: Path):
+    """The file to read ``path`` from: a ``.osm.bz2`` decompressed once into a temporary ``.osm`` (in the
+    system's temporary folder, removed after; disk for the XML, memory for a block), else ``path`` itself.
+    libosmium reads a file twice (the areas' pass, then the elements') and the deletion scan once more: a bz2
+    decompressed three times took 40 % of the CPU of reading a 38 MB XML (gzip is ~20x faster to decompress, and
+    is read as it is). A file the Python decompressor refuses (cut short, not bz2), or a copy that does not fit,
+    is read as it is: libosmium's message then names what is wrong with it."""
+    if not path.name.lower().endswith(".osm.bz2"):
+        yield path
+        return
+    import bz2
+    import shutil
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="bevclassic-osm-") as tmp:
+        copy = Path(tmp) / (path.name[:-len(".bz2")] or "map.osm")
+        try:
+            with bz2.open(path, "rb") as f, open(copy, "wb") as out:
+                shutil.copyfileobj(f, out, 1 << 22)
+        except (OSError, EOFError, ValueError):
+            copy = path
+        yield copy
 
 
 def _xml_opener(path: Path):
@@ -196,7 +223,7 @@ def _digit_then_e(text: bytes) -> bool:
     return bool((((a[:-1] - 48) < 10) & ((a[1:] | 32) == ord("e"))).any())
 
 
-def _check_exponent(path: Path, field: str, text: str) -> None:
+def _check_exponent(path: Path, xml: Path, field: str, text: str) -> None:
     try:
         v = float(text)
     except ValueError:  # '1e': libosmium's own "wrong format for coordinate" names it
@@ -205,7 +232,7 @@ def _check_exponent(path: Path, field: str, text: str) -> None:
         return
     pat = re.compile(rf"\b{field}\s*=\s*[\"']{re.escape(text)}[\"']")
     line, eid = None, None
-    for number, row in enumerate(_xml_lines(path), 1):  # the error path only
+    for number, row in enumerate(_xml_lines(xml), 1):  # the error path only
         hit = pat.search(row)
         if hit:
             line = number
@@ -317,7 +344,8 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     def note(what: str, n: int = 1):
         _note(notes, what, n)
 
-    osm = _collect(path, note, notes, signal_stop_lines=signal_stop_lines, node_index=node_index)
+    with _readable_xml(path) as xml:
+        osm = _collect(path, xml, note, notes, signal_stop_lines=signal_stop_lines, node_index=node_index)
     proj, walk_xy, crossing_xy = _project(osm, projection, path)
     repairs: list = []
     right = -1.0 if driving_side == "right" else 1.0        # shapely offset: + = left
@@ -344,10 +372,11 @@ class _Collected:
         self.special: dict[int, tuple[tuple[str, ...], dict]] = {}  # node id -> (kinds, tags)
 
 
-def _collect(path: Path, note, notes: dict[str, int], *, signal_stop_lines: bool, node_index: str) -> _Collected:
-    """One pass of pyosmium over the file: each element sorted by its tags into :class:`_Collected`, what is
-    skipped counted in ``notes`` (through ``note``). A value libosmium refuses is an InputError naming the
-    file, and in a plain ``.osm`` the line and the element."""
+def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_lines: bool,
+             node_index: str) -> _Collected:
+    """One pass of pyosmium over the file ``xml`` (``path`` or its decompressed copy): each element sorted by
+    its tags into :class:`_Collected`, what is skipped counted in ``notes`` (through ``note``). A value libosmium
+    refuses is an InputError naming ``path``, and in an XML file the line and the element."""
     import osmium
     import shapely
 
@@ -355,9 +384,9 @@ def _collect(path: Path, note, notes: dict[str, int], *, signal_stop_lines: bool
     roads, walks, crossings_w, areas, special = osm.roads, osm.walks, osm.crossings, osm.areas, osm.special
     wkb = osmium.geom.WKBFactory()
     keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
-    gone = _editor_deleted(path)
+    gone = _editor_deleted(path, xml)
     try:
-        fp = (osmium.FileProcessor(_osmium_file(osmium, path)).with_locations(node_index)
+        fp = (osmium.FileProcessor(_osmium_file(osmium, xml)).with_locations(node_index)
               .with_areas(osmium.filter.KeyFilter("amenity", "parking", "highway"))
               .with_filter(osmium.filter.KeyFilter(*keys)))
         for o in fp:
@@ -405,7 +434,7 @@ def _collect(path: Path, note, notes: dict[str, int], *, signal_stop_lines: bool
                 continue                                     # walkway areas come from the area pass
             pts = [(n.lon, n.lat, n.ref) for n in o.nodes if n.location.valid()]
             if len(pts) < len(o.nodes):
-                _check_node_ranges(o.nodes, path)
+                _check_node_ranges(o.nodes, path, xml)
             if len(pts) < len(o.nodes):
                 note("way nodes without a location (outside the extract)", len(o.nodes) - len(pts))
             if len(pts) < 2:
@@ -445,7 +474,7 @@ def _collect(path: Path, note, notes: dict[str, int], *, signal_stop_lines: bool
     except (RuntimeError, ValueError, osmium.InvalidLocationError) as e:
         # libosmium names the value, not where it is ("illegal id: 'x2'", "can not parse timestamp: 'yesterday'"
         # were ValueError tracebacks): an XML file, plain or compressed, is searched for it
-        line, key = _locate_xml_value(path, str(e))
+        line, key = _locate_xml_value(xml, str(e))
         raise InputError(f"cannot read OSM data ({e})", file=path, line=line, key=key) from None
     return osm
 
@@ -574,7 +603,7 @@ def _osmium_file(osmium, path: Path):
 _UNDEFINED = 2147483647  # libosmium's coordinate of a node the file does not hold
 
 
-def _check_node_ranges(nodes, path: Path) -> None:
+def _check_node_ranges(nodes, path: Path, xml: Path) -> None:
     """Refuse a way node whose latitude or longitude the file gives out of range (lat='95'): libosmium
     reads it as a node without a location, and it was counted as "outside the extract", the way drawn
     without it."""
@@ -585,7 +614,7 @@ def _check_node_ranges(nodes, path: Path) -> None:
         lat, lon = loc.lat_without_check(), loc.lon_without_check()
         field, v = ("lat", lat) if not -90 <= lat <= 90 else ("lon", lon)
         raise InputError(f"node {'latitude' if field == 'lat' else 'longitude'} out of range, got {v:g}",
-                         file=path, line=_line_of(path, "node", str(n.ref)), key=f"node {n.ref}.{field}")
+                         file=path, line=_line_of(xml, "node", str(n.ref)), key=f"node {n.ref}.{field}")
 
 
 def _line_of(path: Path, element: str, eid: str) -> int | None:
