@@ -1,6 +1,7 @@
 """Session 25, probe25: a demanding user's findings, each with the test that failed before its fix."""
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
@@ -90,3 +91,40 @@ def test_an_osm_bz2_is_decompressed_once(tmp_path, monkeypatch):
     with pytest.raises(InputError) as e:
         read_vector_map(packed)
     assert e.value.file == str(packed) and e.value.line == 5 and e.value.key == "node 3.lat", e.value
+
+
+# --- eval --scheduler: distributed's own "Failed to reconnect" line is not printed beside eval's error -----
+def test_eval_on_a_lost_scheduler_says_it_once(tmp_path, monkeypatch, capfd):
+    """The lead's left-over (probe22): a run whose scheduler went away printed distributed's "distributed.client -
+    ERROR - Failed to reconnect to scheduler after 30.00 seconds, closing client" (its logger, set up by dask's
+    config) before eval's own message, which names the address and what was kept. The run is simulated: the
+    library's evaluate logs what distributed's client logs, then fails as run_on_dask does."""
+    pytest.importorskip("distributed")
+    import logging
+
+    import distributed  # noqa: F401 - dask's logging config: the handler that printed the line
+
+    from bevclassic import evaluation
+    from bevclassic.errors import BevError
+
+    def lost(*args, **kwargs):
+        logging.getLogger("distributed.client").error(
+            "Failed to reconnect to scheduler after %.2f seconds, closing client", 30.0)
+        logging.getLogger("distributed.client").warning("another line of the client's")
+        raise BevError("lost the connection to the Dask scheduler at tcp://127.0.0.1:9 mid-run")
+
+    monkeypatch.setattr(evaluation, "evaluate", lost)
+    logged = io.StringIO()  # what dask's handler prints (it writes to the stderr of when distributed was imported)
+    handler = logging.StreamHandler(logged)
+    logging.getLogger("distributed.client").addHandler(handler)
+    capfd.readouterr()
+    try:
+        code = cli_main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--scheduler",
+                         "tcp://127.0.0.1:9"])
+    finally:
+        logging.getLogger("distributed.client").removeHandler(handler)
+    err = capfd.readouterr().err + logged.getvalue()
+    assert code == 1 and "lost the connection to the Dask scheduler" in err, err
+    assert "Failed to reconnect" not in err, err  # was printed
+    assert "another line of the client's" in err  # the rest of the user's logging as it was
+    assert not logging.getLogger("distributed.client").filters  # the filter goes with the run

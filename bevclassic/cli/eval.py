@@ -49,6 +49,13 @@ def segmenter_line(name: str, used: dict[str, int]) -> str:
     return f"segmenter {name}: {', '.join(parts) or 'no samples'}"
 
 
+class _DaskLostSchedulerLine:
+    """A logging filter that drops distributed's "Failed to reconnect to scheduler" record."""
+
+    def filter(self, record) -> bool:
+        return not str(record.msg).startswith("Failed to reconnect to scheduler")
+
+
 def run(args) -> int:
     from . import failed
     from .._io import check_out_dir
@@ -113,12 +120,22 @@ def run(args) -> int:
         notes_before.append(f"--workers {args.workers} is ignored with --scheduler: the cluster's workers "
                             "run the samples")
         remark(notes_before[-1])
+    import logging
+
+    # distributed logs "Failed to reconnect to scheduler after 30.00 seconds, closing client" as an ERROR when it
+    # loses the scheduler: a line of another format before this command's own error, which says that and what
+    # was kept; the client's other log lines are left as the user's logging set-up has them
+    quiet = _DaskLostSchedulerLine()
+    client_log = logging.getLogger("distributed.client")
+    if args.scheduler is not None:
+        client_log.addFilter(quiet)
     try:
         result = evaluate(args.dataset, args.out, config, label=label, workers=args.workers,
                           limit=args.limit, plots=not args.no_plots, on_result=on_result, on_start=on_start,
                           on_note=remark, scheduler=args.scheduler,
                           allow_outside_paths=args.allow_outside_paths)
     finally:
+        client_log.removeFilter(quiet)
         if "bar" in bar:
             bar["bar"].close()
     seg = segmenter_line(config["segmenter"]["name"], result.segmenters)
