@@ -287,7 +287,10 @@ def decode_bitmask(mask: np.ndarray, n_classes: int) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.dtype != np.uint8 or mask.ndim != 2:
         raise ValueError(f"bitmask must be a 2D uint8 array, got {mask.dtype} {mask.shape}")
-    return np.stack([(mask >> i) & 1 for i in range(n_classes)]).astype(bool)
+    out = np.empty((n_classes,) + mask.shape, bool)  # written layer by layer: a uint8 stack first took twice
+    for i in range(n_classes):
+        np.not_equal(mask & np.uint8(1 << i), 0, out=out[i])
+    return out
 
 
 def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None,
@@ -296,6 +299,14 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
 
     Errors name the referencing file, line and key when given, and the PNG itself.
     """
+    return decode_bitmask(read_bitmask_bits(path, n_classes, key=key, file_for_errors=file_for_errors, line=line),
+                          n_classes)
+
+
+def read_bitmask_bits(path: str | Path, n_classes: int, *, key: str | None = None,
+                      file_for_errors: str | Path | None = None, line: int | None = None) -> np.ndarray:
+    """:func:`read_bitmask_png` before decoding: the (H, W) uint8 bitmask, one byte a pixel (the decoded
+    stack takes ``n_classes``), checked the same way."""
     import cv2
 
     path = Path(path)
@@ -319,7 +330,7 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
                          f"{img.dtype} with shape {img.shape}", **where)
     if n_classes < 8 and np.any(img >> n_classes):
         raise InputError(f"{path} sets bits above the {n_classes} declared classes", **where)
-    return decode_bitmask(img, n_classes)
+    return img
 
 
 #: PNG colour types by number (the IHDR chunk's byte 25)

@@ -128,3 +128,38 @@ def test_eval_on_a_lost_scheduler_says_it_once(tmp_path, monkeypatch, capfd):
     assert "Failed to reconnect" not in err, err  # was printed
     assert "another line of the client's" in err  # the rest of the user's logging as it was
     assert not logging.getLogger("distributed.client").filters  # the filter goes with the run
+
+
+# --- a window of a map is decoded alone ----------------------------------------------------------------------
+def test_a_window_decodes_its_own_pixels_not_the_whole_map(tmp_path):
+    """The lead's left-over: Dataset.load_window decoded the whole map into its (C, H, W) stack (a byte a pixel and
+    class) and cropped a view of it: a 500 m window of a 3 km town held 324 MB (eval of 6 samples with the index
+    cached: 523 MB max RSS, now 321 MB). Now the map's bitmask (a byte a pixel) is read once and each window
+    decoded alone; the window is the same, pixel for pixel and frame."""
+    import tracemalloc
+
+    from bevclassic.dataset import Dataset
+
+    d = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(d), "--samples", "2", "--seed", "3", "--town-size", "1000", "-q"]) == 0
+    ds = Dataset(d)
+    s = ds.samples[0]
+    tracemalloc.start()
+    try:
+        window, grid = ds.load_window(s)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    h, w = ds.map_frame(s.map).shape
+    assert h * w == 2000 * 2000 and window.layers.shape == (6, 1000, 1000)
+    # the map's bitmask (4 MB) and the window's stack (6 MB); was the whole map's stack, twice (48 MB)
+    assert peak < 6 * h * w / 2, peak
+    whole = Dataset(d).load_map(s.map).crop(grid.window)
+    assert window.frame == whole.frame and np.array_equal(window.layers, whole.layers)
+    assert window.classes == whole.classes
+    # a second window of the map reads no file again; once the whole map is decoded (an index built), windows are
+    # views of it
+    other, _ = ds.load_window(ds.samples[1])
+    assert np.array_equal(other.layers, Dataset(d).load_map(s.map).crop(ds.grid(ds.samples[1]).window).layers)
+    m = ds.load_map(s.map)
+    assert np.shares_memory(ds.load_window(s)[0].layers, m.layers)

@@ -13,8 +13,8 @@ from .._io import SMALL_JSON_BYTES, WRITE_LOCK, check_not_empty, load_json, not_
 from ..errors import DatasetError, InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
-from ..raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, png_ihdr,
-                      read_bitmask_png)
+from ..raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, decode_bitmask,
+                      png_ihdr, read_bitmask_bits, read_bitmask_png)
 from .model import (_DEFAULT_HEADER, FORMAT_NAME, FORMAT_VERSION, PARTIAL_SAMPLES, DatasetHeader, Sample,
                     read_georeference, sample_paths)
 
@@ -120,6 +120,8 @@ class Dataset:
             self.samples.append(s)
         self._by_id = {s.id: s for s in self.samples}
         self._map_cache: tuple[str, MapRaster] | None = None
+        # the bitmask of the map whose windows were read last (one byte a pixel; the decoded map takes one a class)
+        self._bits_cache: tuple[str, np.ndarray] | None = None
         self._frames: dict[str, MapFrame] = {}
 
     def _read_header(self) -> DatasetHeader:
@@ -233,13 +235,21 @@ class Dataset:
     def load_map(self, map_rel: str, *, sample: Sample | None = None) -> MapRaster:
         if self._map_cache is not None and self._map_cache[0] == map_rel:
             return self._map_cache[1]
+        m = MapRaster(decode_bitmask(self._map_bits(map_rel, sample), len(self.classes)), self.classes,
+                      self.map_frame(map_rel, sample=sample))
+        self._map_cache, self._bits_cache = (map_rel, m), None  # the decoded map serves the windows now
+        return m
+
+    def _map_bits(self, map_rel: str, sample: Sample | None) -> np.ndarray:
+        """The map's (H, W) uint8 bitmask, read once while its windows are read."""
+        if self._bits_cache is not None and self._bits_cache[0] == map_rel:
+            return self._bits_cache[1]
         frame = self.map_frame(map_rel, sample=sample)
         png = self.resolve(map_rel, key="map", line=sample.line if sample else None)
         self._check_map_header(map_rel, frame)  # before decoding: a wrong-size map is not allocated
-        layers = read_bitmask_png(png, len(self.classes))
-        m = MapRaster(layers, self.classes, frame)
-        self._map_cache = (map_rel, m)
-        return m
+        self._bits_cache = None  # the last map's goes before the next is read
+        self._bits_cache = (map_rel, read_bitmask_bits(png, len(self.classes)))
+        return self._bits_cache[1]
 
     def window_bounds(self, sample: Sample) -> tuple[float, float, float, float]:
         _check_sample(sample)
@@ -292,7 +302,13 @@ class Dataset:
     def load_window(self, sample: Sample) -> tuple[MapRaster, SearchGrid]:
         """The map crop covering the sample's search window, and the window's grid."""
         grid = self.grid(sample)
-        return self.load_map(sample.map, sample=sample).crop(grid.window), grid
+        if self._map_cache is not None and self._map_cache[0] == sample.map:  # decoded already (an index built)
+            return self._map_cache[1].crop(grid.window), grid
+        # the window's pixels decoded alone: a narrow window of a city map took the whole map's stack (a byte a
+        # pixel and class: 860 MB for a 6 km square at 0.5 m/px), its bitmask is a sixth of that
+        rows, cols, frame = self.map_frame(sample.map, sample=sample).crop_slices(grid.window)
+        layers = decode_bitmask(self._map_bits(sample.map, sample)[rows, cols], len(self.classes))
+        return MapRaster(layers, self.classes, frame), grid
 
     def _load_query_png(self, rel: str, valid_rel: str | None, res: float, sample: Sample, key: str) -> BEVRaster:
         samples_path = self.root / "samples.jsonl"
