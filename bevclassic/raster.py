@@ -29,9 +29,10 @@ from .limits import Limit, positive_number
 
 __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
-    "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
+    "read_bitmask_png", "read_bitmask_bits", "write_bitmask_png", "render_query", "project_query_to_map",
     "RasterTooLargeError", "check_raster_size", "max_raster_mb", "set_max_raster_mb", "MAX_RASTER_ENV",
-    "DEFAULT_MAX_RASTER_MB", "positive_finite", "downsample", "DRAW_SHIFT", "fill_polygons", "draw_polylines", "fill_disc",
+    "DEFAULT_MAX_RASTER_MB", "positive_finite", "downsample", "DRAW_SHIFT", "fill_polygons", "draw_polylines",
+    "fill_disc",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.

@@ -4,8 +4,8 @@ Reads ``sensors.lidar`` (format ``sensors.lidar_format``, moved into the ego fra
 ``sensors.T_ego_lidar``) and, when present, the toolkit extension
 ``sensors.lidar_history``: earlier sweeps ``[{lidar, lidar_format, T_ego_lidar,
 rel_pose}]`` (``rel_pose`` = that sweep's ego frame in the current one, as
-``history[].rel_pose``; without it the sweep is placed by ICP, extra ``lidar``), which are accumulated into the current ego frame before the
-BEV is built (the paper's multi-frame input). The front end is
+``history[].rel_pose``; without it the sweep is placed by ICP, extra ``lidar``), which are
+accumulated into the current ego frame before the BEV is built (the paper's multi-frame input). The front end is
 :func:`bevclassic.lidar.lidar_bev`; its options are ``bev.*``.
 """
 from __future__ import annotations
