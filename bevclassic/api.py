@@ -179,11 +179,16 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         accept_p_2m`` (0.9 by default), None (UNRATED) where p_2m is not calibrated (a
         feature-matching aligner) or not estimated (``calibration`` ``none``: p_2m None, no hypotheses).
     """
+    from ._checks import is_finite_number
     from .grid import grid_for
     from .localizer import Localizer
     from .presets import resolve
     from .stages import SensorInput
 
+    if query_resolution is not None and not is_finite_number(query_resolution, positive=True):
+        # the frame's "resolution must be ..." read as the map's, which the same call gives as resolution=
+        raise ValueError(f"query_resolution must be a positive finite number (metres per query pixel), got "
+                         f"{query_resolution!r}")
     q = as_query(query, resolution=query_resolution, valid=query_valid, classes=classes)
     m = as_map(map_raster, resolution=resolution, bounds=bounds, classes=classes)
     if localizer is None:

@@ -163,3 +163,18 @@ def test_a_window_decodes_its_own_pixels_not_the_whole_map(tmp_path):
     assert np.array_equal(other.layers, Dataset(d).load_map(s.map).crop(ds.grid(ds.samples[1]).window).layers)
     m = ds.load_map(s.map)
     assert np.shares_memory(ds.load_window(s)[0].layers, m.layers)
+
+
+# --- bc.localize names query_resolution, not the map's resolution ------------------------------------------
+@pytest.mark.parametrize("value", ["0.5", 0, -0.5, float("nan"), True])
+def test_a_bad_query_resolution_is_named_as_the_caller_wrote_it(value):
+    """bc.localize(query, bits, resolution=0.5, bounds=..., query_resolution="0.5") said "resolution must be a
+    positive finite number, got '0.5'": the map's argument, which the call gave right."""
+    import bevclassic as bc
+
+    bits = np.zeros((200, 200), np.uint8)
+    bits[80:120] = 1
+    query = np.zeros((100, 100), np.uint8)
+    with pytest.raises(ValueError, match=r"^query_resolution must be a positive finite number \(metres per query "
+                                         r"pixel\), got " + repr(value).replace(".", r"\.")):
+        bc.localize(query, bits, resolution=0.5, bounds=(0, 0, 100, 100), query_resolution=value)
