@@ -178,3 +178,13 @@ def test_a_bad_query_resolution_is_named_as_the_caller_wrote_it(value):
     with pytest.raises(ValueError, match=r"^query_resolution must be a positive finite number \(metres per query "
                                          r"pixel\), got " + repr(value).replace(".", r"\.")):
         bc.localize(query, bits, resolution=0.5, bounds=(0, 0, 100, 100), query_resolution=value)
+
+
+# --- train-retriever --help says what --threads 0 does ----------------------------------------------------
+def test_train_retriever_help_says_what_threads_0_means(capsys):
+    """`--threads 0` trains with torch's own thread count (the code's "0: torch's default" error wording), which
+    --help did not say: a user reading "torch CPU threads" could take 0 for no threads, or an error."""
+    with pytest.raises(SystemExit):
+        cli_main(["train-retriever", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "0: torch's own count" in text, text

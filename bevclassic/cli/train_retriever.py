@@ -41,7 +41,8 @@ def add_arguments(p):
                    help="any training option, e.g. --set sigma_d=30 --set lambda_ce=0.5 --set model.dim=64 "
                         "--set model.train_backbone=true (repeatable)")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch CPU threads (default 1: the toolkit targets shared CPU machines)")
+                   help="torch CPU threads (default 1: the toolkit targets shared CPU machines; 0: torch's own count, "
+                        "one a core)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the window draws and the initial weights (default 0: a rerun is the same run)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
