@@ -188,3 +188,43 @@ def test_train_retriever_help_says_what_threads_0_means(capsys):
         cli_main(["train-retriever", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "0: torch's own count" in text, text
+
+
+# --- two map renders of one --out: the second is refused, not interleaved ----------------------------------
+def test_a_second_render_of_one_out_is_refused_while_the_first_writes(tmp_path, monkeypatch, capsys):
+    """Two `map render`s of one --out, the second wholly between the first's sidecar and its PNG, left the second's
+    sidecar beside the first's PNG: two windows of one size, so a base map of one window georeferenced as the other,
+    silently (both said "wrote"). The second now finds the first's lock and says so (exit 1); the files are the
+    first's, PNG and sidecar."""
+    from pathlib import Path
+
+    import cv2
+
+    import bevclassic.raster as raster
+
+    demo = Path(__file__).resolve().parents[1] / "maps" / "demo_town.geojson"
+    out = tmp_path / "m.png"
+    real, second = raster.write_bitmask_png, []
+
+    def with_a_second_render(path, layers):
+        if not second:  # the other render runs while this one is between its sidecar and its PNG
+            second.append(None)
+            second[0] = cli_main(["map", "render", str(demo), "--window", "300", "300", "500", "500", "--out",
+                                  str(out), "--no-preview"])
+        return real(path, layers)
+
+    monkeypatch.setattr(raster, "write_bitmask_png", with_a_second_render)
+    assert cli_main(["map", "render", str(demo), "--window", "0", "0", "200", "200", "--out", str(out),
+                     "--no-preview"]) == 0
+    err = capsys.readouterr().err
+    assert second == [1] and "is being written by another `bevclassic map render`" in err, err  # was 0
+    assert json.loads(out.with_suffix(".json").read_text())["bounds"] == [0.0, 0.0, 200.0, 200.0]  # was 300 ... 500
+    monkeypatch.setattr(raster, "write_bitmask_png", real)
+    assert cli_main(["map", "render", str(demo), "--window", "0", "0", "200", "200", "--out",
+                     str(tmp_path / "alone.png"), "--no-preview"]) == 0
+    assert np.array_equal(cv2.imread(str(out), cv2.IMREAD_UNCHANGED),
+                          cv2.imread(str(tmp_path / "alone.png"), cv2.IMREAD_UNCHANGED))
+    # the lock was let go: the next render of that --out goes ahead
+    assert cli_main(["map", "render", str(demo), "--window", "300", "300", "500", "500", "--out", str(out),
+                     "--no-preview"]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["bounds"] == [300.0, 300.0, 500.0, 500.0]

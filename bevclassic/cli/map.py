@@ -11,10 +11,11 @@ repairs the reader made) and a colour preview ``NAME_preview.png``.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
-from .._io import atomic_write_text, check_out_file, check_own_file
+from .._io import atomic_write_text, check_out_file, check_own_file, open_lock, take_lock
 from . import failed, path
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
@@ -81,7 +82,7 @@ def run(args) -> int:
     if args.map_command == "render":  # before any work: --out must be a writable file path
         check_out_file(args.out)
         _check_render_outputs(args)
-    from ..raster import set_max_raster_mb, write_bitmask_png
+    from ..raster import set_max_raster_mb
     from ..vector import rasterize, read_vector_map
     from ..vector.rasterize import check_resolution, window_frame
 
@@ -123,10 +124,31 @@ def run(args) -> int:
             "frame": vmap.frame, "source": str(args.map), "repairs": list(vmap.repairs)}
     if vmap.projection is not None:
         side["projection"] = vmap.projection.to_json()
-    # the sidecar first and whole (a render stopped after it leaves a sidecar and no PNG, which the
-    # next render replaces; a PNG without its sidecar would be refused as someone's picture)
     out.parent.mkdir(parents=True, exist_ok=True)
-    # an earlier render's PNG (and preview) go first: stopped between the new sidecar and the new PNG, the
+    # one render of an --out at a time: two interleaved left one's sidecar beside the other's PNG (two windows
+    # of one size: a base map silently misplaced); the second is refused, as a second bev or localize into a
+    # folder is
+    lock = out.with_name(f".{out.name}.lock")
+    fd = open_lock(lock, what="a map render's lock", read=False)
+    try:
+        if not take_lock(fd):
+            return failed(args, f"--out {out} is being written by another `bevclassic map render` (its lock "
+                          f"{lock.name} is held); wait for it to finish or pick another --out", 1)
+        _write_render(args, out, side, frame, raster, dt)
+    finally:
+        os.close(fd)  # closing drops the lock; the empty lock file stays (removing it would let two late renders
+        # lock two different files)
+    _say_render(args, vmap, frame, raster)
+    return 0
+
+
+def _write_render(args, out: Path, side: dict, frame, raster, dt: float) -> None:
+    """The sidecar, the PNG and the preview of a render, under its lock."""
+    from ..raster import write_bitmask_png
+
+    # the sidecar first and whole (a render stopped after it leaves a sidecar and no PNG, which the
+    # next render replaces; a PNG without its sidecar would be refused as someone's picture).
+    # An earlier render's PNG (and preview) go first: stopped between the new sidecar and the new PNG, the
     # old PNG beside the new sidecar read as a base map of the new bounds (a shifted window of the same
     # size: the same shape, silently misplaced); _check_render_outputs made sure they are ours
     for old in (out, out.with_name(out.stem + "_preview.png")):
@@ -141,6 +163,10 @@ def run(args) -> int:
 
         prev = save_rgb(out.with_name(out.stem + "_preview.png"), colorize(raster.layers, raster.classes))
         print(f"wrote {prev}")
+
+
+def _say_render(args, vmap, frame, raster) -> None:
+    """What the render drew, and notes on its window."""
     for c, n in zip(raster.classes, raster.layers.reshape(len(raster.classes), -1).sum(1)):
         print(f"  {c:<14} {int(n):>9} px")
     if vmap.repairs:
@@ -157,4 +183,3 @@ def run(args) -> int:
     empty = [c for c in vmap.classes_present() if not raster.layer(c).any()]
     if empty:
         print(f"note: {', '.join(empty)} present in the map but not inside this window")
-    return 0
