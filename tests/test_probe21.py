@@ -377,7 +377,9 @@ def test_a_resolution_given_as_text_or_a_bool_is_refused(demo_arrays, kwargs):
     args = {"resolution": 0.5, "bounds": bounds, "window": (50, 50, 550, 550), **kwargs}
     with pytest.raises(ValueError) as e:  # float("0.5") took the text, unlike every number of the format
         bc.localize(query, bits, **args)
-    assert str(e.value) == f"resolution must be a positive finite number, got {next(iter(kwargs.values()))!r}"
+    name, value = next(iter(kwargs.items()))  # named as the call names it (probe25: the query's was "resolution")
+    hint = " (metres per query pixel)" if name == "query_resolution" else ""
+    assert str(e.value) == f"{name} must be a positive finite number{hint}, got {value!r}"
 
 
 def test_a_resolution_of_a_numpy_type_still_localizes(demo_arrays):
