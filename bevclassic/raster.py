@@ -29,9 +29,10 @@ from .limits import Limit, positive_number
 
 __all__ = [
     "CLASSES", "MARKING_CLASSES", "BEVRaster", "MapRaster", "encode_bitmask", "decode_bitmask",
-    "read_bitmask_png", "write_bitmask_png", "render_query", "project_query_to_map",
+    "read_bitmask_png", "read_bitmask_bits", "write_bitmask_png", "render_query", "project_query_to_map",
     "RasterTooLargeError", "check_raster_size", "max_raster_mb", "set_max_raster_mb", "MAX_RASTER_ENV",
-    "DEFAULT_MAX_RASTER_MB", "positive_finite", "downsample", "DRAW_SHIFT", "fill_polygons", "draw_polylines", "fill_disc",
+    "DEFAULT_MAX_RASTER_MB", "positive_finite", "downsample", "DRAW_SHIFT", "fill_polygons", "draw_polylines",
+    "fill_disc",
 ]
 
 #: The paper's six classes, in the order of the dataset format's default header.
@@ -287,7 +288,10 @@ def decode_bitmask(mask: np.ndarray, n_classes: int) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.dtype != np.uint8 or mask.ndim != 2:
         raise ValueError(f"bitmask must be a 2D uint8 array, got {mask.dtype} {mask.shape}")
-    return np.stack([(mask >> i) & 1 for i in range(n_classes)]).astype(bool)
+    out = np.empty((n_classes,) + mask.shape, bool)  # written layer by layer: a uint8 stack first took twice
+    for i in range(n_classes):
+        np.not_equal(mask & np.uint8(1 << i), 0, out=out[i])
+    return out
 
 
 def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None,
@@ -296,6 +300,14 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
 
     Errors name the referencing file, line and key when given, and the PNG itself.
     """
+    return decode_bitmask(read_bitmask_bits(path, n_classes, key=key, file_for_errors=file_for_errors, line=line),
+                          n_classes)
+
+
+def read_bitmask_bits(path: str | Path, n_classes: int, *, key: str | None = None,
+                      file_for_errors: str | Path | None = None, line: int | None = None) -> np.ndarray:
+    """:func:`read_bitmask_png` before decoding: the (H, W) uint8 bitmask, one byte a pixel (the decoded
+    stack takes ``n_classes``), checked the same way."""
     import cv2
 
     path = Path(path)
@@ -319,7 +331,7 @@ def read_bitmask_png(path: str | Path, n_classes: int, *, key: str | None = None
                          f"{img.dtype} with shape {img.shape}", **where)
     if n_classes < 8 and np.any(img >> n_classes):
         raise InputError(f"{path} sets bits above the {n_classes} declared classes", **where)
-    return decode_bitmask(img, n_classes)
+    return img
 
 
 #: PNG colour types by number (the IHDR chunk's byte 25)
