@@ -1238,6 +1238,6 @@ def run_summary(metrics: dict) -> list[tuple[str, str]]:
 
         index = index_build_ms(metrics)
         rows.append(("CPU per query", f"{t['mean_cpu_ms']:.0f} ms" + (
-            f" (with building map indexes, once per map: {index:.0f} ms a query of wall time)" if index is not None
-            else "")))
+            f" (with building or loading map indexes, once per map: {index:.0f} ms a query of wall time)"
+            if index is not None else "")))
     return rows

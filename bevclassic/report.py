@@ -435,10 +435,10 @@ INDEX_MS_NOTED = 20.0
 
 
 def index_build_ms(m: dict) -> float | None:
-    """The mean ms per query a run spent building map indexes (metrics.json ``timing.stage_mean_ms.index``: the
-    first query of a map builds its index, or checks the cached file's bytes, the next ones view it), when that
-    is at least :data:`INDEX_SHARE_NOTED` of its CPU per query and :data:`INDEX_MS_NOTED`; else None (an index
-    read from the cache costs a few ms)."""
+    """The mean ms per query a run spent building or loading map indexes (metrics.json
+    ``timing.stage_mean_ms.index``: the first query of a map builds its index, or loads the cached file and checks
+    its bytes, the next ones view it), when that is at least :data:`INDEX_SHARE_NOTED` of its CPU per query and
+    :data:`INDEX_MS_NOTED`; else None (a small index read from the cache costs a few ms)."""
     timing = m.get("timing") or {}
     cpu, index = timing.get("mean_cpu_ms"), (timing.get("stage_mean_ms") or {}).get("index")
     if not (is_finite_number(cpu) and is_finite_number(index)) or cpu <= 0:

@@ -299,11 +299,11 @@ def test_eval_and_eval_compare_say_when_cpu_per_query_holds_an_index_build(tmp_p
     assert index1 > 3 * index2, (index1, index2)
     line1 = next(ln for ln in first.splitlines() if "CPU per query" in ln)
     line2 = next(ln for ln in second.splitlines() if "CPU per query" in ln)
-    assert f"(with building map indexes, once per map: {index1:.0f} ms a query of wall time)" in line1, line1
+    assert f"(with building or loading map indexes, once per map: {index1:.0f} ms a query of wall time)" in line1, line1
     assert "building" not in line2, line2
     assert cli_main(["eval-compare", str(tmp_path / "first"), str(tmp_path / "second")]) == 0
     err = capsys.readouterr().err
-    assert f"the CPU ms/query of first ({index1:.0f} ms a query of wall time) includes building map indexes" in err
+    assert f"the CPU ms/query of first ({index1:.0f} ms a query of wall time) includes building or loading map indexes" in err
     assert cli_main(["eval-compare", str(tmp_path / "second"), str(tmp_path / "second")]) == 2  # given twice
     capsys.readouterr()
 

@@ -69,9 +69,9 @@ def run(args) -> int:
         # the same configuration read 397 against 161 ms a query: the first run of a dataset built its map's index
         # (2.9 s in its first query's CPU), the next read it from the cache
         parts = ", ".join(f"{name} ({ms:.0f} ms a query of wall time)" for name, ms in built if ms is not None)
-        notes.append(f"the CPU ms/query of {parts} includes building map indexes (once per map), the other runs' "
-                     f"does not (read from the cache): that column is not like for like (an eval into a new --out "
-                     f"reads the index now cached)")
+        notes.append(f"the CPU ms/query of {parts} includes building or loading map indexes (once per map), "
+                     f"the other runs' does not (their indexes cost next to nothing to read): that column is not like "
+                     f"for like (an eval into a new --out reads the index now cached)")
     empty = [name for name, m, _ in rows if not m["splits"][args.split]["n"]]
     if empty and args.split != "overall":  # a row of dashes read as a broken run, or as a split the run failed
         notes.append(f"the {args.split} split of {', '.join(empty)} holds no sample (the samples' context): "
