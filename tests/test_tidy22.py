@@ -281,8 +281,9 @@ def test_a_ctrl_c_landing_as_the_json_result_is_written_adds_no_second_object(mo
 
     import signal
 
-    # Python's own Ctrl-C handler, whatever an earlier test in this worker process left installed (under xdist
-    # the test met another handler, which does not raise: main returned 0)
+    # Python's own Ctrl-C handler, whatever disposition pytest inherited: started in the background by a
+    # non-interactive shell (`cmd &` in a script, as a harness does) it has SIGINT ignored, and main then
+    # rightly ignores the Ctrl-C too and returns 0 (probe25_notes.md, item 6)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     out = _InterruptedAsWritten()
     monkeypatch.setattr(sys, "stdout", out)
