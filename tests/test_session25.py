@@ -17,3 +17,32 @@ def test_bench_fine_counts_only_map_sets_as_real_maps():
     real = [r["dataset"] for r in recs if groups["real maps (all)"](r)]
     assert real == ["real_av2_s2", "real_holland_s3", "av2-pit_noisy_s1"]
     assert [r["dataset"] for r in recs if groups["clean48"](r)] == ["clean48_s7"]
+
+
+def test_osm_ways_in_tunnels_are_left_off_the_surface_map_and_counted(tmp_path):
+    """A road and a footway in a tunnel, and an underground corridor, lie under what the street's sensors see: they
+    are skipped and counted; a building passage and a road on layer -1 alone (under a bridge) stay on the map."""
+    from test_mut24_vector import _osm_file
+    from test_osm import BASE, PROJ
+
+    from bevclassic.vector import read_vector_map
+
+    p = _osm_file(tmp_path, [
+        (1, [(0, 0), (200, 0)], {"highway": "residential"}),
+        (2, [(0, 100), (200, 100)], {"highway": "service", "tunnel": "yes", "layer": "-2"}),
+        (3, [(0, 150), (200, 150)], {"highway": "footway", "tunnel": "yes"}),
+        (4, [(0, 200), (200, 200)], {"highway": "footway", "location": "underground"}),
+        (5, [(0, 250), (200, 250)], {"highway": "residential", "tunnel": "building_passage"}),
+        (6, [(0, 300), (200, 300)], {"highway": "residential", "layer": "-1"})])
+    vm = read_vector_map(p, "osm", projection=PROJ)
+    roads = vm.area("drivable_area")
+    walk = vm.area("walkway")
+    ys = (0, 100, 250, 300)
+    # each way's carriageway (5.5 m residential, 3.5 m service) around its centreline y, at x = 100
+    from shapely.geometry import Point
+
+    on_road = [roads.covers(Point(BASE[0] + 100, BASE[1] + y)) for y in ys]
+    assert on_road == [True, False, True, True]
+    assert walk.is_empty
+    notes = " | ".join(vm.notes)
+    assert "highway=service ways below the surface" in notes and "highway=footway ways below the surface" in notes, notes

@@ -21,6 +21,14 @@ and ``junction=roundabout``) decides the side of stop lines, whether a centre di
 inferred, and the driving direction of :attr:`VectorMap.lanes` (the centre of the right
 lane both ways on a two-way road, traffic on the right unless ``driving_side="left"``).
 
+Below the surface
+-----------------
+The map is the ground surface a vehicle's sensors see from the street, so highway ways and areas in a
+tunnel (``tunnel=yes|culvert|flooded``, and ``location=underground``, ``indoor=yes``) are skipped and counted:
+drawn, they put road under the buildings and squares above them. ``tunnel=building_passage`` (a passage
+through a building at street level) and ``covered=yes`` are kept, and so is ``layer`` alone (it orders
+crossing ways, a road under a bridge is still on the surface).
+
 Walkways -> ``walkway``
 -----------------------
 ``highway=footway|pedestrian|path`` ways (``footway=sidewalk`` included) and
@@ -116,6 +124,7 @@ WALK_WIDTH_M = {"footway": 2.0, "pedestrian": 4.0, "path": 1.5, "cycleway": 2.5,
 CROSSING_DEPTH_M = 3.0
 _NO_PAINT = ("unmarked", "no", "informal")
 _OFF_SURFACE_PARKING = ("underground", "multi-storey", "rooftop", "garage_boxes", "carports", "sheds")
+_TUNNEL = ("yes", "culvert", "flooded")
 _DIVIDER = (0.12, (3.0, 6.0))
 _WIDTH_RE = re.compile(r"^\s*(\d+(?:[.,]\d+)?)\s*(m|meters?|metres?)?\s*$")
 #: feet and inches, as the OSM wiki writes them (``10'``, ``10'6"``), or ``12 ft``: US maps tag widths so
@@ -414,6 +423,9 @@ def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_
                 continue
             if o.is_area():
                 cls = _area_class(tags)
+                if cls is not None and _below_surface(tags):
+                    note(f"{cls} areas below the surface (tunnel, underground, indoor)")
+                    continue
                 if cls is not None:
                     try:
                         g = shapely.from_wkb(bytes.fromhex(wkb.create_multipolygon(o)))
@@ -427,6 +439,9 @@ def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_
                 continue
             hw = tags.get("highway")
             if hw is None:
+                continue
+            if _below_surface(tags):
+                note(f"highway={hw} ways below the surface (tunnel, underground, indoor)")
                 continue
             if tags.get("area") == "yes":
                 if hw not in ("pedestrian", "footway"):
@@ -658,6 +673,12 @@ def _locate_xml_value(path: Path, message: str) -> tuple[int | None, str | None]
             where = f"{elem} {eid.group(1)}" if elem in ("node", "way", "relation") and eid else elem
             return i, f"{where}.{hit.group(1)}" if where else hit.group(1)
     return None, None
+
+
+def _below_surface(tags) -> bool:
+    """Whether a way or area lies below the ground surface (see "Below the surface" above)."""
+    return (tags.get("tunnel") in _TUNNEL or tags.get("location") == "underground"
+            or tags.get("indoor") == "yes")
 
 
 def _area_class(tags) -> str | None:
