@@ -46,3 +46,25 @@ def test_osm_ways_in_tunnels_are_left_off_the_surface_map_and_counted(tmp_path):
     assert walk.is_empty
     notes = " | ".join(vm.notes)
     assert "highway=service ways below the surface" in notes and "highway=footway ways below the surface" in notes, notes
+
+
+def test_an_osm_xml_with_ways_before_their_nodes_is_refused_naming_the_first_late_node(tmp_path):
+    """Overpass' ``out; >; out skel`` writes the ways first; libosmium then locates none of their nodes, and the
+    map read as "no roads ... (is it an OSM extract?)". The same elements nodes first read as a map."""
+    import pytest
+
+    from bevclassic.errors import InputError
+    from bevclassic.vector import read_vector_map
+
+    nodes = "".join(f"  <node id='{i}' lat='{la}' lon='{lo}' version='1'/>\n" for i, la, lo in
+                    ((1, 60.17, 24.94), (2, 60.17, 24.945), (3, 60.172, 24.945), (4, 60.172, 24.94)))
+    way = ("  <way id='10' version='1'>\n" + "".join(f"    <nd ref='{i}'/>\n" for i in (1, 2, 3, 4))
+           + "    <tag k='highway' v='residential'/>\n  </way>\n")
+    head = "<?xml version='1.0'?>\n<osm version='0.6' generator='Overpass API'>\n"
+    (tmp_path / "sorted.osm").write_text(head + nodes + way + "</osm>\n")
+    (tmp_path / "overpass.osm").write_text(head + way + nodes + "</osm>\n")
+    assert not read_vector_map(tmp_path / "sorted.osm", "osm").area("drivable_area").is_empty
+    with pytest.raises(InputError) as e:
+        read_vector_map(tmp_path / "overpass.osm", "osm")
+    msg = str(e.value)
+    assert "overpass.osm:10:" in msg and "node 1 comes after a way" in msg and "osmium sort" in msg, msg

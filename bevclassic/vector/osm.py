@@ -150,6 +150,7 @@ def _editor_deleted(path: Path, xml: Path) -> dict[str, set[int]]:
     opener = _xml_opener(xml)
     if opener is None:
         return out
+    seen_way = False
     try:
         # a tag cut by a window's edge is found whole in the next (the windows overlap by 4 KiB); one
         # found twice is one id
@@ -160,12 +161,32 @@ def _editor_deleted(path: Path, xml: Path) -> dict[str, set[int]]:
                     out[m.group(1).decode()].add(int(i.group(1)))
             for m in (_EXPONENT_COORD.finditer(text) if _digit_then_e(text) else ()):
                 _check_exponent(path, xml, m.group(1).decode(), m.group(2).decode())
+            seen_way = _check_nodes_first(path, xml, text, seen_way)
     except (OSError, EOFError, ValueError) as e:
         if opener is open or isinstance(e, InputError):
             raise
         # a compressed file cut short or not compressed at all: libosmium's own message names it (zlib
         # even reads plain XML behind a .gz name, which Python's gzip refuses)
     return out
+
+
+def _check_nodes_first(path: Path, xml: Path, text: bytes, seen_way: bool) -> bool:
+    """Refuse an XML whose nodes do not all come before its ways (Overpass' ``out; >; out skel`` writes the ways
+    first): libosmium locates a way's nodes only from nodes read before it, and every way node it had not met read
+    as "outside the extract", the map drawn without those ways or refused as holding no roads. ``text``: the next
+    window of :func:`byte_windows` (overlapping the one before, so only a node after a way *in this window*, or any
+    node once a way was seen in an earlier window and none in this one, is out of order). Returns ``seen_way``."""
+    w = text.find(b"<way")
+    if w < 0 and not seen_way:
+        return False
+    n = text.find(b"<node", max(w, 0))
+    if n >= 0:
+        i = _ID_ATTR.search(text, n, n + 400)
+        nid = i.group(1).decode() if i else None
+        raise InputError(f"node {nid} comes after a way: libosmium locates a way's nodes only from nodes before it "
+                         f"(sort the file, e.g. `osmium sort {path.name} -o sorted.osm`)", file=path,
+                         line=_line_of(xml, "node", nid) if nid else None)
+    return True
 
 
 @contextlib.contextmanager
