@@ -68,3 +68,48 @@ def test_an_osm_xml_with_ways_before_their_nodes_is_refused_naming_the_first_lat
         read_vector_map(tmp_path / "overpass.osm", "osm")
     msg = str(e.value)
     assert "overpass.osm:10:" in msg and "node 1 comes after a way" in msg and "osmium sort" in msg, msg
+
+
+def _london(tmp_path):
+    """A London street (x eastwards) with a stop node, direction=forward (traffic going east stops there)."""
+    body = ("<?xml version='1.0'?>\n<osm version='0.6'>\n"
+            "  <node id='1' lat='51.5000' lon='-0.1300' version='1'/>\n"
+            "  <node id='2' lat='51.5000' lon='-0.1291' version='1'>\n    <tag k='highway' v='stop'/>\n"
+            "    <tag k='direction' v='forward'/>\n  </node>\n  <node id='3' lat='51.5000' lon='-0.1280' version='1'/>\n"
+            "  <way id='10' version='1'>\n    <nd ref='1'/>\n    <nd ref='2'/>\n    <nd ref='3'/>\n"
+            "    <tag k='highway' v='residential'/>\n  </way>\n</osm>\n")
+    p = tmp_path / "london.osm"
+    p.write_text(body)
+    return p
+
+
+def test_a_left_hand_country_s_stop_line_is_on_the_left_half_and_the_cli_can_say_so(tmp_path, capsys):
+    """Eastbound traffic keeps left in London: its stop line is on the north half of the carriageway. The file
+    does not say so; --driving-side left does (map info and render), and map info says which side it took."""
+    from bevclassic.cli import main
+    from bevclassic.vector import read_vector_map
+
+    src = _london(tmp_path)
+    north = {}
+    for side in ("right", "left"):
+        m = read_vector_map(src, "osm", driving_side=side)
+        stop = [f for f in m.features if f.cls == "stop_line"][0].geometry
+        cy = m.area("drivable_area").centroid.y
+        north[side] = (stop.bounds[1] - cy, stop.bounds[3] - cy)
+    assert north["right"][1] < 0.5 and north["left"][0] > -0.5, north
+    assert main(["map", "info", str(src), "--driving-side", "left"]) == 0
+    assert "traffic taken as left-hand" in capsys.readouterr().out
+    assert main(["map", "info", str(src)]) == 0
+    assert "traffic taken as right-hand" in capsys.readouterr().out
+    out = tmp_path / "l.png"
+    assert main(["map", "render", str(src), "--out", str(out), "--no-preview", "--driving-side", "left"]) == 0
+    assert out.is_file()
+
+
+def test_driving_side_is_a_usage_error_on_a_map_whose_lanes_carry_their_direction(tmp_path, capsys):
+    from bevclassic.cli import main
+
+    src = tmp_path / "m.geojson"
+    src.write_text('{"type": "FeatureCollection", "features": []}')
+    assert main(["map", "info", str(src), "--driving-side", "left"]) == 2
+    assert "--driving-side applies to OpenStreetMap maps" in capsys.readouterr().err

@@ -29,11 +29,13 @@ def add_arguments(p):
     info.add_argument("map", type=path, help="vector map file")
     info.add_argument("--format", choices=MAP_FORMATS, default=None,
                       help="map format (default: guessed from the file)")
+    add_driving_side(info)
     text = "render a vector map (or a window of it) to a base-map PNG"
     r = sub.add_parser("render", help=text, description=text)
     r.add_argument("map", type=path, help="vector map file")
     r.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
+    add_driving_side(r)
     r.add_argument("--window", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), default=None,
                    help="world window in metres (default: the whole map)")
     r.add_argument("--res", type=float, default=0.5, help="metres per pixel (default 0.5)")
@@ -41,6 +43,32 @@ def add_arguments(p):
     r.add_argument("--no-preview", action="store_true", help="do not write the colour preview")
     r.add_argument("--max-raster-mb", type=float, default=None, metavar="MB",
                    help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")
+
+
+def add_driving_side(p) -> None:
+    """``--driving-side``: the side traffic keeps to on an OpenStreetMap map (the file does not say)."""
+    p.add_argument("--driving-side", choices=("right", "left"), default=None,
+                   help="OpenStreetMap maps: the side traffic keeps to, for stop lines and the lanes of two-way roads "
+                        "(default right; left for the UK, Japan, Singapore, Australia, India, ...)")
+
+
+def reader_options(args) -> dict:
+    """The options ``read_vector_map`` takes from the command line (``--driving-side``); an InputError where the
+    map's format has no such choice (its lanes carry their own direction)."""
+    from ..errors import InputError
+    from ..vector.io import guess_format
+
+    side = getattr(args, "driving_side", None)
+    if side is None:
+        return {}
+    try:
+        fmt = args.format or guess_format(args.map)
+    except InputError:
+        return {"driving_side": side}  # the read then says what is wrong with the file
+    if fmt != "osm":
+        raise InputError(f"--driving-side applies to OpenStreetMap maps; a {fmt} map records its lanes' direction",
+                         file=args.map)
+    return {"driving_side": side}
 
 
 def _check_render_outputs(args) -> None:
@@ -88,6 +116,10 @@ def run(args) -> int:
 
     from ..errors import InputError
 
+    try:
+        options = reader_options(args)
+    except InputError as e:
+        return failed(args, str(e), 2)
     if args.map_command == "render":
         # arguments first: a bad --res/--window/--max-raster-mb fails before a big map is read, as the usage
         # error it is (2: the command line needs changing, not the map)
@@ -98,7 +130,7 @@ def run(args) -> int:
                 window_frame(args.window, args.res)
         except InputError as e:
             return failed(args, str(e), 2)
-    vmap = read_vector_map(args.map, args.format)
+    vmap = read_vector_map(args.map, args.format, **options)
     if args.map_command == "info":
         print(vmap.summary())
         x0, y0, x1, y1 = vmap.bounds

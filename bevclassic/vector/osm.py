@@ -386,6 +386,10 @@ def read_osm(path: str | Path, *, projection: str | Projection = "auto", driving
     features += _node_features(osm.roads, osm.special, note, src, repairs, right)
     notes_t = tuple(f"skipped {n} {k}" if not k.startswith("ignored") else f"{k}: {n}x"
                     for k, n in sorted(notes.items()))
+    # said on every map: the file cannot tell, and a left-hand country read as right-hand puts every stop line
+    # of a two-way road, and its lanes, on the wrong half
+    notes_t += (f"traffic taken as {driving_side}-hand: stop lines and the lanes of two-way roads on the "
+                f"{driving_side}",)
     return VectorMap(tuple(features), frame=f"osm:{proj.name}", source=src, repairs=tuple(repairs), notes=notes_t,
                      lanes=tuple(lanes_out), projection=proj)
 
