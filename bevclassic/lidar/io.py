@@ -16,7 +16,8 @@ Formats (``sensors.lidar_format``):
 * ``feather``: an Argoverse 2 sweep (columns x, y, z, intensity, laser_number),
   read with pyarrow (optional extra ``av2``).
 
-Intensities outside 0..65535 are refused in every format.
+Field, column and array names are matched regardless of case and of CloudCompare's ``scalar_`` prefix
+(``Intensity``, ``scalar_Intensity``). Intensities outside 0..65535 are refused in every format.
 
 Bad input (missing file, empty cloud, a file whose size is not a whole number of
 records, a ``.bin`` whose values do not fit its format, e.g. nuScenes records read as KITTI,
@@ -347,13 +348,13 @@ def _named_columns(arr: np.ndarray, path) -> tuple:
         raise InputError(f"a structured array needs fields x, y and z; {missing} missing (fields: {list(names)})",
                          file=path, key=", ".join(missing))
     a = arr.reshape(-1)
-    inten_key = next((k for k in _INTENSITY_FIELDS if k in names), "intensity")
-    inten = a[inten_key] if inten_key in names else None
-    ring = next((a[k] for k in _RING_FIELDS if k in names), None)
+    inten_key, ring_key = _field(names, _INTENSITY_FIELDS), _field(names, _RING_FIELDS)
+    inten = None if inten_key is None else a[inten_key]
+    ring = None if ring_key is None else a[ring_key]
     for k in ("x", "y", "z"):
         if a[k].dtype.kind not in "iuf" or a[k].dtype.shape:
             raise InputError(f"field {k!r} must be numbers, got dtype {a[k].dtype}", file=path, key=k)
-    return np.stack([a["x"], a["y"], a["z"]], 1), inten, ring, inten_key
+    return np.stack([a["x"], a["y"], a["z"]], 1), inten, ring, inten_key or "intensity"
 
 
 def _read_bin(path: Path, fmt: str):
@@ -459,21 +460,21 @@ def _read_npz(path: Path, fmt: str):
     # the file opened here: np.load left its own handle open when the zip was cut short (BadZipFile)
     with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
         keys = set(z.files)
-        for name in ("xyz", "intensity", "laser_number", "ring", "points"):
+        inten_key, ring_key = _field(keys, _INTENSITY_FIELDS), _field(keys, _RING_FIELDS)
+        for name in ("xyz", inten_key, ring_key, "points"):
             if name in keys:
                 _check_array(_npz_shape(z, name), path, name)
         if "xyz" in keys:
             xyz = np.asarray(z["xyz"])
             if xyz.ndim != 2 or xyz.shape[1] != 3:
                 raise InputError(f"array 'xyz' must be (N, 3), got shape {xyz.shape}", file=path, key="xyz")
-            inten = np.asarray(z["intensity"]) if "intensity" in keys else None
-            ring_key = "laser_number" if "laser_number" in keys else ("ring" if "ring" in keys else None)
+            inten = np.asarray(z[inten_key]) if inten_key else None
             ring = np.asarray(z[ring_key]) if ring_key else None
-            for name, a in (("intensity", inten), (ring_key, ring)):
+            for name, a in ((inten_key, inten), (ring_key, ring)):
                 if a is not None and a.reshape(-1).shape[0] != len(xyz):
                     raise InputError(f"array '{name}' has {a.size} values for {len(xyz)} points",
                                      file=path, key=name)
-            return xyz, inten, ring, "intensity"
+            return xyz, inten, ring, inten_key or "intensity"
         if "points" in keys:
             return _columns(np.asarray(z["points"]), path)
         raise InputError(f"expected arrays 'xyz' (+ intensity, laser_number) or 'points', found "
@@ -496,15 +497,32 @@ def _read_open3d(path: Path, fmt: str):
         why = " (open3d could not parse its header: keywords in capitals, as FIELDS, POINTS, DATA?)" \
             if not len(xyz) and fmt == "pcd" else ""
         raise InputError(f"open3d read {len(xyz)} points where the header declares {n}{why}", file=path)
-    inten_key = next((k for k in _INTENSITY_FIELDS if k in fields), "intensity")
-    ring = next((fields[k] for k in _RING_FIELDS if k in fields), None)
+    inten_key, ring_key = _field(fields, _INTENSITY_FIELDS), _field(fields, _RING_FIELDS)
     # an rgb/colors field is colour, not return intensity: it is not used
-    return xyz, fields.get(inten_key), ring, inten_key
+    return xyz, fields.get(inten_key), fields.get(ring_key), inten_key or "intensity"
 
 
-#: field names read as intensity / laser index from .pcd and .ply, first match wins
+#: field names read as intensity / laser index (every format that names its fields), first match wins
 _INTENSITY_FIELDS = ("intensity", "reflectance", "i")
 _RING_FIELDS = ("ring", "laser_number")
+
+
+def _field(names, wanted: tuple[str, ...]) -> str | None:
+    """The first of ``names`` (a file's fields, columns or arrays) that is one of ``wanted``, matched regardless
+    of case and of CloudCompare's ``scalar_`` prefix: PDAL and LAS exports write ``Intensity``, CloudCompare
+    ``scalar_Intensity``, and such a field was dropped as no intensity, silently (the BEV then has no paint)."""
+    def plain(name: str) -> str:
+        low = name.lower()
+        return low[len("scalar_"):] if low.startswith("scalar_") else low
+
+    names = list(names)
+    for w in wanted:
+        if w in names:  # an exact name first
+            return w
+        match = next((k for k in names if plain(k) == w), None)
+        if match is not None:
+            return match
+    return None
 _PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
 _HEADER_MAX_BYTES = 1 << 16
 #: the longest ascii data row read (a row of a few dozen numbers is a few hundred bytes)
@@ -742,6 +760,7 @@ def _read_feather(path: Path, fmt: str):
     if missing:
         raise InputError(f"missing columns {missing} (found {sorted(cols)})", file=path)
     xyz = np.stack([table[c].to_numpy().astype(np.float64) for c in ("x", "y", "z")], 1)
-    inten = table["intensity"].to_numpy().astype(np.float64) if "intensity" in cols else None
-    ring = table["laser_number"].to_numpy() if "laser_number" in cols else None
-    return xyz, inten, ring, "intensity"
+    inten_key, ring_key = _field(table.column_names, _INTENSITY_FIELDS), _field(table.column_names, _RING_FIELDS)
+    inten = table[inten_key].to_numpy().astype(np.float64) if inten_key else None
+    ring = table[ring_key].to_numpy() if ring_key else None
+    return xyz, inten, ring, inten_key or "intensity"

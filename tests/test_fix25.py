@@ -1,0 +1,59 @@
+"""fix25: the defects probe25r found in the sensor readers, dataset builders and map readers, each against a
+known truth (tests/test_fix25.py fails on the code before each fix)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bevclassic.errors import InputError
+from bevclassic.lidar.io import read_point_cloud
+
+
+def _sweep(n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-30, 30, (n, 3)).astype(np.float32)
+    inten = rng.uniform(0, 200, n).round().astype(np.float32)
+    ring = rng.integers(0, 32, n).astype(np.uint16)
+    return xyz, inten, ring
+
+
+def _ply(path, xyz, columns, types):
+    """A binary little-endian PLY of x, y, z (float) and ``columns`` written with the PLY type names ``types``."""
+    np_type = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int16": "<i2", "uint16": "<u2",
+               "int": "<i4", "uint": "<u4", "int8": "i1", "uint32": "<u4", "float": "<f4", "double": "<f8"}
+    dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + [(k, np_type[t]) for k, t in zip(columns, types)]
+    rec = np.zeros(len(xyz), dt)
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    for k, v in columns.items():
+        rec[k] = v
+    head = ("ply\nformat binary_little_endian 1.0\n" f"element vertex {len(xyz)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            + "".join(f"property {t} {k}\n" for k, t in zip(columns, types)) + "end_header\n")
+    path.write_bytes(head.encode() + rec.tobytes())
+    return path
+
+
+# --- finding 2: intensity fields named Intensity / scalar_Intensity / REFLECTANCE ----------------------------
+@pytest.mark.parametrize("name", ["Intensity", "scalar_Intensity", "REFLECTANCE"])
+def test_intensity_field_matched_regardless_of_case(tmp_path, name):
+    xyz, inten, ring = _sweep()
+    rec = np.zeros(len(xyz), [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), (name, "<f4"), ("Ring", "<u2")])
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec[name], rec["Ring"] = inten, ring
+    np.save(tmp_path / "c.npy", rec)
+    np.savez(tmp_path / "c.npz", xyz=xyz, **{name: inten})
+    _ply(tmp_path / "c.ply", xyz, {name: inten, "ring": ring}, ["float", "uchar"])
+    for f in ("c.npy", "c.npz", "c.ply"):
+        c = read_point_cloud(tmp_path / f)
+        assert c.intensity is not None, f
+        np.testing.assert_array_equal(c.intensity, inten)
+    np.testing.assert_array_equal(read_point_cloud(tmp_path / "c.npy").ring, ring)
+
+
+def test_feather_reflectance_column(tmp_path):
+    pa = pytest.importorskip("pyarrow")
+    feather = pytest.importorskip("pyarrow.feather")
+    xyz, inten, ring = _sweep()
+    feather.write_feather(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "Reflectance": inten}),
+                          tmp_path / "c.feather")
+    np.testing.assert_array_equal(read_point_cloud(tmp_path / "c.feather").intensity, inten)
