@@ -57,3 +57,28 @@ def test_feather_reflectance_column(tmp_path):
     feather.write_feather(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "Reflectance": inten}),
                           tmp_path / "c.feather")
     np.testing.assert_array_equal(read_point_cloud(tmp_path / "c.feather").intensity, inten)
+
+
+# --- finding 3: PLY properties of types open3d skips (ushort, short, char, uint) ------------------------------
+@pytest.mark.parametrize("kind", ["binary_little_endian", "binary_big_endian", "ascii"])
+@pytest.mark.parametrize("typ", ["ushort", "short", "uint"])
+def test_ply_types_open3d_skips_are_read(tmp_path, typ, kind):
+    pytest.importorskip("open3d")
+    xyz, inten, ring = _sweep()
+    inten16 = (inten * 100).astype(np.uint16)
+    path = _ply(tmp_path / "o.ply", xyz, {"intensity": inten16, "ring": ring}, [typ, "ushort"])
+    if kind != "binary_little_endian":  # the same values in the other two encodings
+        text = path.read_bytes()
+        head, data = text.split(b"end_header\n")
+        rec = np.frombuffer(data, np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", {
+            "ushort": "<u2", "short": "<i2", "uint": "<u4"}[typ]), ("ring", "<u2")]))
+        head = head.replace(b"binary_little_endian", kind.encode())
+        if kind == "ascii":
+            body = "".join(f"{float(x)!r} {float(y)!r} {float(z)!r} {int(i)} {int(r)}\n" for x, y, z, i, r in rec)
+            path.write_bytes(head + b"end_header\n" + body.encode())
+        else:
+            path.write_bytes(head + b"end_header\n" + rec.astype(rec.dtype.newbyteorder(">")).tobytes())
+    c = read_point_cloud(path)
+    np.testing.assert_array_equal(c.xyz, xyz)
+    np.testing.assert_array_equal(c.intensity, inten16.astype(np.float32))
+    np.testing.assert_array_equal(c.ring, ring)

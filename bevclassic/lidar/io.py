@@ -485,7 +485,13 @@ def _read_open3d(path: Path, fmt: str):
     # open3d reads whatever a header promises (a .pcd saying 2000 points with 500 in it
     # comes back as 2000, the rest at the origin), so the header is checked against the
     # data first; the tensor reader keeps every field (the legacy one drops intensity)
-    n = _pcd_points(path) if fmt == "pcd" else _ply_points(path)
+    if fmt == "pcd":
+        n = _pcd_points(path)
+    else:
+        n, layout = _ply_points(path)
+        skipped = _ply_skipped(layout)
+        if skipped:  # open3d drops these properties (a warning it prints, silenced below): read them here
+            return _ply_numpy(path, layout, skipped)
     o3d = require("open3d")
     # open3d prints its warnings to stdout ("[Open3D WARNING] Read PCD failed: unable to parse header."), and
     # the library never prints: what they say is raised below
@@ -677,8 +683,52 @@ _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort"
               "double": 8, "float64": 8}
 
 
-def _ply_points(path: Path) -> int:
-    """Vertices of a .ply file after checking its header against its data."""
+#: PLY property types open3d's tensor reader skips ("unsupported datatype"): a ``ushort intensity``, the PLY
+#: specification's name that PCL, CloudCompare and Blender write, was read as no intensity, silently
+_O3D_PLY_SKIPS = frozenset({"char", "int8", "short", "int16", "ushort", "uint", "uint32"})
+_PLY_NUMPY = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2", "ushort": "u2", "int16": "i2",
+              "uint16": "u2", "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4", "float": "f4",
+              "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _ply_skipped(layout: dict) -> list[tuple]:
+    """The vertex properties bevclassic uses (x, y, z, an intensity, a ring) whose type open3d skips."""
+    props = [p for p in layout["props"] if p]
+    names = [p[0] for p in props]
+    used = {"x", "y", "z", _field(names, _INTENSITY_FIELDS), _field(names, _RING_FIELDS)}
+    return [p for p in props if p[0] in used and p[2] in _O3D_PLY_SKIPS]
+
+
+def _ply_numpy(path: Path, layout: dict, skipped: list[tuple]):
+    """x, y, z, intensity and ring of a .ply read with numpy (the header gives every offset), for the properties
+    open3d skips; a list property before or in the vertices (sizes vary) is refused naming the line and type."""
+    if layout["lists"]:
+        name, line, typ = skipped[0][0], skipped[0][3], skipped[0][2]
+        raise InputError(f"vertex property {name!r} is of type {typ}, which open3d cannot read, and list properties "
+                         f"up to the vertices leave its place unknown: write it as "
+                         f"uint16 or float", file=path, line=line, key=name)
+    props = layout["props"]
+    order = ">" if layout["kind"] == "binary_big_endian" else "<"
+    dt = np.dtype([(p[0], order + _PLY_NUMPY[p[2]]) for p in props])
+    n = layout["n"]
+    if layout["kind"] == "ascii":
+        rows = np.loadtxt(path, dtype=np.float64, skiprows=layout["header_lines"] + layout["rows_before"],
+                          max_rows=n, ndmin=2)
+        if rows.shape != (n, len(props)):
+            raise InputError(f"the vertex rows hold {rows.shape[1]} values where the header declares "
+                             f"{len(props)} properties", file=path, line=layout["line"], key="element vertex")
+        cols = {p[0]: rows[:, i] for i, p in enumerate(props)}
+    else:
+        rec = np.fromfile(path, dtype=dt, count=n, offset=layout["offset"] + layout["bytes_before"])
+        cols = {k: rec[k] for k in dt.names}
+    inten_key, ring_key = _field(cols, _INTENSITY_FIELDS), _field(cols, _RING_FIELDS)
+    xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1)
+    return xyz, cols.get(inten_key), cols.get(ring_key), inten_key or "intensity"
+
+
+def _ply_points(path: Path) -> tuple[int, dict]:
+    """Vertices of a .ply file after checking its header against its data, and the vertex layout (properties
+    as (name, size, type, line), the data's offset, what comes before the vertices)."""
     lines, offset = _header_lines(path, b"end_header")
     if not lines or lines[0][1] != "ply":
         raise InputError("not a PLY file (no 'ply' first line)", file=path, line=1)
@@ -694,7 +744,7 @@ def _ply_points(path: Path) -> int:
                 elements.append([words[1], int(words[2]), number, []])
             elif words[0] == "property" and elements:
                 props = elements[-1][3]
-                props.append(None if words[1] == "list" else (words[-1], _PLY_SIZES[words[1]]))
+                props.append(None if words[1] == "list" else (words[-1], _PLY_SIZES[words[1]], words[1], number))
         except (IndexError, ValueError, KeyError):
             raise InputError(f"cannot parse header line {text!r}", file=path, line=number) from None
     if kind not in ("ascii", "binary_little_endian", "binary_big_endian"):
@@ -713,8 +763,12 @@ def _ply_points(path: Path) -> int:
     if twice:
         raise InputError(f"vertex property(ies) {twice} named twice", file=path, line=line, key="element vertex")
     before = elements[:v + 1]
-    if any(p is None for e in before for p in e[3]):
-        return n  # a list property before the vertices: sizes vary, nothing to check against
+    lists = any(p is None for e in before for p in e[3])
+    layout = {"n": n, "kind": kind, "props": props, "line": line, "lists": lists, "offset": offset,
+              "header_lines": len(lines), "rows_before": sum(e[1] for e in before[:-1]),
+              "bytes_before": 0 if lists else sum(e[1] * sum(p[1] for p in e[3]) for e in before[:-1])}
+    if lists:
+        return n, layout  # a list property before the vertices: sizes vary, nothing to check against
     size = path.stat().st_size - offset
     if kind == "ascii":
         rows = 0
@@ -731,7 +785,7 @@ def _ply_points(path: Path) -> int:
     if short:
         raise InputError(f"the header declares {n} vertices, {got}: truncated or corrupt file",
                          file=path, line=line, key="element vertex")
-    return n
+    return n, layout
 
 
 def _read_feather(path: Path, fmt: str):
