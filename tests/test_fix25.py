@@ -82,3 +82,18 @@ def test_ply_types_open3d_skips_are_read(tmp_path, typ, kind):
     np.testing.assert_array_equal(c.xyz, xyz)
     np.testing.assert_array_equal(c.intensity, inten16.astype(np.float32))
     np.testing.assert_array_equal(c.ring, ring)
+
+
+# --- finding 9: a cloud of zeros, or of byte-swapped floats -------------------------------------------------
+def test_cloud_of_zeros_or_byteswapped_refused(tmp_path):
+    np.zeros((5000, 4), np.float32).tofile(tmp_path / "zeros.bin")
+    xyz, inten, _ = _sweep(5000)
+    xyz = (xyz * 8).round() / 8  # short mantissas (as a real sweep's) byte-swap into denormals, ~1e-38 m
+    np.c_[xyz, inten].astype(">f4").tofile(tmp_path / "be.bin")
+    for f in ("zeros.bin", "be.bin"):
+        with pytest.raises(InputError, match="within 0.001 m of one point") as e:
+            read_point_cloud(tmp_path / f)
+        assert e.value.file.endswith(f)
+    np.c_[xyz, inten].astype("<f4").tofile(tmp_path / "le.bin")  # the same sweep in its byte order reads
+    assert len(read_point_cloud(tmp_path / "le.bin")) == 5000
+
