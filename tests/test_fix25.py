@@ -97,3 +97,18 @@ def test_cloud_of_zeros_or_byteswapped_refused(tmp_path):
     np.c_[xyz, inten].astype("<f4").tofile(tmp_path / "le.bin")  # the same sweep in its byte order reads
     assert len(read_point_cloud(tmp_path / "le.bin")) == 5000
 
+
+# --- finding 15: PCL padding fields '_' given twice crashed open3d -----------------------------------------
+def test_pcd_with_two_padding_fields_refused(tmp_path):
+    xyz, inten, _ = _sweep()
+    n = len(xyz)
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("_", "<f4"), ("intensity", "<f4"), ("__", "<f4")])
+    r = np.zeros(n, dt)
+    r["x"], r["y"], r["z"] = xyz.T
+    r["intensity"] = inten
+    h = (f"VERSION 0.7\nFIELDS x y z _ intensity _\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
+         f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
+    (tmp_path / "pad2.pcd").write_bytes(h.encode() + r.tobytes())
+    with pytest.raises(InputError, match="padding") as e:
+        read_point_cloud(tmp_path / "pad2.pcd")
+    assert (e.value.line, e.value.key) == (2, "FIELDS")

@@ -614,7 +614,11 @@ def _pcd_points(path: Path) -> int:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"no {missing} in FIELDS {names}", file=path, line=line, key="FIELDS")
-    twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # "_": PCL's padding
+    if names.count("_") > 1:  # open3d then writes past its buffers: a segfault or a heap corruption, no message
+        raise InputError(f"FIELDS {names} names PCL's padding '_' {names.count('_')} times, which open3d cannot "
+                         f"read (the process dies): write the file without padding fields, or with one",
+                         file=path, line=line, key="FIELDS")
+    twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # one "_": PCL's padding, read fine
     if twice:  # open3d keeps the last of them: "x y z z" read the intensity column as z
         raise InputError(f"field(s) {twice} named twice in FIELDS {names}", file=path, line=line, key="FIELDS")
     _check_viewpoint(path, *field("VIEWPOINT", _IDENTITY_VIEWPOINT))
