@@ -112,3 +112,42 @@ def test_pcd_with_two_padding_fields_refused(tmp_path):
     with pytest.raises(InputError, match="padding") as e:
         read_point_cloud(tmp_path / "pad2.pcd")
     assert (e.value.line, e.value.key) == (2, "FIELDS")
+
+
+# --- Lanelet2 fixtures: one lanelet 146 m x 5.6 m, its tags and extra elements given -------------------------
+def _lanelet_osm(path, lanelet_tags=None, extra=""):
+    def node(i, la, lo):
+        return f"  <node id='{i}' lat='{la}' lon='{lo}'/>\n"
+
+    def way(i, refs, tags):
+        return (f"  <way id='{i}'>\n" + "".join(f"    <nd ref='{r}'/>\n" for r in refs)
+                + "".join(f"    <tag k='{k}' v='{v}'/>\n" for k, v in tags.items()) + "  </way>\n")
+
+    tags = {"type": "lanelet", "subtype": "road"} if lanelet_tags is None else lanelet_tags
+    rel = ("  <relation id='100'>\n    <member type='way' ref='11' role='left'/>\n"
+           "    <member type='way' ref='10' role='right'/>\n"
+           + "".join(f"    <tag k='{k}' v='{v}'/>\n" for k, v in tags.items()) + "  </relation>\n")
+    body = (node(1, 49.0, 8.40) + node(2, 49.0, 8.402) + node(3, 49.00005, 8.40) + node(4, 49.00005, 8.402)
+            + way(10, [1, 2], {"type": "line_thin", "subtype": "solid"})
+            + way(11, [3, 4], {"type": "line_thin", "subtype": "dashed"}))
+    path.write_text("<?xml version='1.0'?>\n<osm version='0.6'>\n" + body + extra + rel + "</osm>\n")
+    return path
+
+
+# --- finding 6: Lanelet2 lanelets without subtype, bus / emergency lanes, play streets, shared walkways ------
+def test_lanelet2_subtypes_by_the_specification(tmp_path):
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    road = read_lanelet2(_lanelet_osm(tmp_path / "road.osm"))
+    area = road.area("drivable_area").area
+    assert 700 < area < 1000 and len(road.lanes) == 1  # 146 m x 5.6 m
+    for sub, lanes in ((None, 1), ("play_street", 1), ("bus_lane", 0), ("emergency_lane", 0)):
+        tags = {"type": "lanelet"} if sub is None else {"type": "lanelet", "subtype": sub}
+        m = read_lanelet2(_lanelet_osm(tmp_path / f"{sub}.osm", tags))
+        assert m.area("drivable_area").area == pytest.approx(area), sub
+        assert len(m.lanes) == lanes, sub
+        assert not m.notes, (sub, m.notes)
+    m = read_lanelet2(_lanelet_osm(tmp_path / "sw.osm", {"type": "lanelet", "subtype": "shared_walkway"}))
+    assert m.area("walkway").area == pytest.approx(area) and m.area("drivable_area").area == 0
+    m = read_lanelet2(_lanelet_osm(tmp_path / "bike.osm", {"type": "lanelet", "subtype": "bicycle_lane"}))
+    assert m.area("drivable_area").area == 0 and m.notes == ("skipped 1 lanelet subtype=bicycle_lane",)

@@ -10,13 +10,16 @@ projection is kept in :attr:`VectorMap.projection` (map sidecars record it).
 
 Tagging -> classes (Lanelet2 tagging specification)
 ---------------------------------------------------
-* lanelet ``subtype=road|highway`` -> ``drivable_area`` polygon (left bound + reversed
+* lanelet ``subtype=road|highway|play_street``, and a lanelet without ``subtype`` (the specification's
+  default, a lane for vehicles) -> ``drivable_area`` polygon (left bound + reversed
   right bound; the right bound is re-oriented to run like the left one, as Lanelet2
   does); its centerline goes to :attr:`VectorMap.lanes` (both directions unless
   ``one_way=yes``);
+* lanelet ``subtype=bus_lane|emergency_lane`` -> ``drivable_area`` (lanes of the carriageway), no centerline
+  in :attr:`VectorMap.lanes` (not a lane a car is driven along);
 * lanelet ``subtype=crosswalk``, and any lanelet bounded by ``zebra_marking`` lines
   -> ``ped_crossing`` polygon; ``zebra_marking`` linestrings -> ``ped_crossing`` lines;
-* lanelet ``subtype=walkway`` and multipolygon ``subtype=walkway`` -> ``walkway``;
+* lanelet ``subtype=walkway|shared_walkway`` and multipolygon ``subtype=walkway`` -> ``walkway``;
 * multipolygon ``subtype=parking`` -> ``carpark_area`` (outer/inner ways are joined into
   rings);
 * linestring ``type=stop_line`` -> ``stop_line`` line (0.5 m, the German Haltlinie);
@@ -46,6 +49,10 @@ if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the pa
 __all__ = ["read_lanelet2"]
 
 _DIVIDER_WIDTH = {"line_thin": 0.12, "line_thick": 0.25}
+#: lanelet subtypes of the carriageway (Lanelet2's LaneletAndAreaTagging.md), None the default "lane": those a
+#: vehicle is driven along give a centerline to :attr:`VectorMap.lanes`, bus and emergency lanes only area
+_VEHICLE_LANES = (None, "road", "highway", "play_street")
+_RESERVED_LANES = ("bus_lane", "emergency_lane")
 _DASH = (3.0, 6.0)
 
 
@@ -123,13 +130,15 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
             ring = np.r_[left, right[::-1]]
             bound_types = {ways[roles[s]][0].get("type") for s in ("left", "right")}
             classes = []
-            if sub in ("road", "highway"):
+            if sub in _VEHICLE_LANES:
                 classes.append("drivable_area")
                 c = centerline(left, right)
                 lanes.append(c)
                 if tags.get("one_way", "yes") != "yes":
                     lanes.append(LineString(np.asarray(c.coords)[::-1]))
-            elif sub == "walkway":
+            elif sub in _RESERVED_LANES:
+                classes.append("drivable_area")
+            elif sub in ("walkway", "shared_walkway"):
                 classes.append("walkway")
             elif sub != "crosswalk":
                 skip(f"lanelet subtype={sub}")
