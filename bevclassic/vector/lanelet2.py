@@ -26,8 +26,9 @@ Tagging -> classes (Lanelet2 tagging specification)
 * linestring ``type=line_thin`` (0.12 m) / ``line_thick`` (0.25 m) -> ``divider``,
   dashed when ``subtype=dashed`` (3 m on, 6 m off, the German urban pattern).
 
-Everything else (curbstones, road borders, virtual lines, buildings, vegetation,
-traffic islands, regulatory elements) is skipped and counted in ``notes``.
+Every other relation (bicycle lanes, buildings, vegetation, traffic islands, regulatory elements) is skipped
+and counted in ``notes``, by type and subtype. Other linestrings (curbstones, road borders, virtual lines)
+bound lanelets and are not drawn by themselves; they are not counted.
 """
 from __future__ import annotations
 
