@@ -151,3 +151,24 @@ def test_lanelet2_subtypes_by_the_specification(tmp_path):
     assert m.area("walkway").area == pytest.approx(area) and m.area("drivable_area").area == 0
     m = read_lanelet2(_lanelet_osm(tmp_path / "bike.osm", {"type": "lanelet", "subtype": "bicycle_lane"}))
     assert m.area("drivable_area").area == 0 and m.notes == ("skipped 1 lanelet subtype=bicycle_lane",)
+
+
+# --- finding 5a: Lanelet2 ids given twice -------------------------------------------------------------------
+@pytest.mark.parametrize("extra, element", [
+    ("  <node id='2' lat='49.01' lon='8.45'/>\n", "node 2"),
+    ("  <way id='10'>\n    <nd ref='1'/>\n    <nd ref='3'/>\n    <tag k='type' v='virtual'/>\n  </way>\n", "way 10"),
+    ("  <relation id='100'>\n    <tag k='type' v='regulatory_element'/>\n  </relation>\n", "relation 100"),
+])
+def test_lanelet2_id_given_twice_refused(tmp_path, extra, element):
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    path = _lanelet_osm(tmp_path / "dup.osm", extra=extra)
+    tag, eid = element.split()
+    lines = [i + 1 for i, t in enumerate(path.read_text().splitlines()) if f"<{tag} id='{eid}'" in t]
+    assert len(lines) == 2
+    with pytest.raises(InputError, match=f"{element} is given twice \\(lines {lines[0]} and {lines[1]}\\)") as e:
+        read_lanelet2(path)
+    assert (e.value.line, e.value.key) == (lines[1], element)
+    # the second one deleted in the editor (JOSM's action='delete'): no duplicate, the map reads
+    path.write_text(path.read_text().replace(extra, extra.replace(f"id='{eid}'", f"id='{eid}' action='delete'")))
+    assert read_lanelet2(path).area("drivable_area").area > 700

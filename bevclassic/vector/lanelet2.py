@@ -29,6 +29,9 @@ Tagging -> classes (Lanelet2 tagging specification)
 Every other relation (bicycle lanes, buildings, vegetation, traffic islands, regulatory elements) is skipped
 and counted in ``notes``, by type and subtype. Other linestrings (curbstones, road borders, virtual lines)
 bound lanelets and are not drawn by themselves; they are not counted.
+
+A node, way or relation id given twice is an error naming both lines (Lanelet2's loader refuses such a map
+too): the last of them was taken, a node given twice moved a road by kilometres, silently.
 """
 from __future__ import annotations
 
@@ -205,6 +208,7 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
     relations: _Relations = []
     deleted = 0
     root = None
+    seen: dict[str, set] = {"node": set(), "way": set(), "relation": set()}
     try:
         for event, el in ET.iterparse(path, events=("start", "end")):
             if event == "start":
@@ -214,6 +218,8 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                 continue
             if _deleted(el):
                 deleted += 1
+            elif el.get("id") in seen[el.tag]:
+                raise _given_twice(path, el.tag, el.get("id"))
             elif el.tag == "node":
                 nid = el.get("id")
                 for field in ("id", "lat", "lon"):
@@ -234,12 +240,21 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
             else:
                 relations.append((el.get("id"), {t.get("k"): t.get("v") for t in el.findall("tag")},
                                   [(m.get("role"), m.get("ref"), m.get("type")) for m in el.findall("member")]))
+            if not _deleted(el):
+                seen[el.tag].add(el.get("id"))
             el.clear()
             if root is not None:
                 root.clear()  # the finished elements the root still lists
     except ET.ParseError as e:
         raise InputError(f"malformed OSM XML ({e})", file=path, line=e.position[0]) from None
     return (ids, lats, lons), ways, relations, deleted
+
+
+def _given_twice(path: Path, element: str, eid: str) -> InputError:
+    lines = _lines_of(path, element, eid)
+    return InputError(f"{element} {eid} is given twice (lines {' and '.join(map(str, lines[:2]))}): an id names "
+                      f"one element of a Lanelet2 map, which of the two was meant cannot be told", file=path,
+                      line=lines[1] if len(lines) > 1 else None, key=f"{element} {eid}")
 
 
 def _mapped_nodes(relations: _Relations, ways: _Ways) -> set[str]:
@@ -265,14 +280,23 @@ def _is_float(v: str) -> bool:
 def _line_of(path: Path, element: str, eid: str | None) -> int | None:
     """The 1-based line of ``<element ... id='eid'`` in the file, for an error's location (ElementTree
     keeps no line numbers; read line by line on the error path only)."""
+    lines = _lines_of(path, element, eid, first=True)
+    return lines[0] if lines else None
+
+
+def _lines_of(path: Path, element: str, eid: str | None, *, first: bool = False) -> list[int]:
+    """The 1-based lines of every ``<element ... id='eid'`` in the file (only the first: ``first``)."""
     if eid is None:
-        return None
+        return []
     pat = re.compile(rf"<{element}\s[^>]*?\bid\s*=\s*[\"']{re.escape(eid)}[\"']")
+    out = []
     with open(path, encoding="utf-8", errors="replace") as f:
         for i, text in enumerate(f, 1):
             if pat.search(text):
-                return i
-    return None
+                out.append(i)
+                if first:
+                    break
+    return out
 
 
 def _deleted(element) -> bool:
