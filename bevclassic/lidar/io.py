@@ -308,7 +308,7 @@ def _clean(path, xyz, inten, ring, min_points, *, inten_key: str = "intensity") 
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
                          f"dropped); at least {min_points} are needed", file=path)
-    spread = float(np.ptp(xyz[finite], axis=0).max())
+    spread = float(np.ptp(xyz[finite], axis=0).max()) if finite.any() else math.inf
     if spread < _MIN_SPREAD_M:  # a sweep spans metres: zeros (a file preallocated, never filled) or denormals
         raise InputError(f"all {int(finite.sum())} points lie within {_MIN_SPREAD_M:g} m of one point "
                          f"({xyz[finite][0].tolist()}): a file of zeros, or another byte order / format?", file=path)
