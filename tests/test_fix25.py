@@ -172,3 +172,76 @@ def test_lanelet2_id_given_twice_refused(tmp_path, extra, element):
     # the second one deleted in the editor (JOSM's action='delete'): no duplicate, the map reads
     path.write_text(path.read_text().replace(extra, extra.replace(f"id='{eid}'", f"id='{eid}' action='delete'")))
     assert read_lanelet2(path).area("drivable_area").area > 700
+
+
+# --- nuScenes builder: findings 5b (names / tokens twice), 12 (a next chain that comes back), 13 (bad records) -
+def _nus(tmp_path, edit=None, table=None):
+    import json
+    import sys
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from test_builders import write_nuscenes_fixture
+
+    root = tmp_path / "nus"
+    write_nuscenes_fixture(root)
+    if edit is not None:
+        p = root / "v1.0-trainval" / f"{table}.json"
+        rows = json.loads(p.read_text())
+        edit(rows)
+        p.write_text(json.dumps(rows))
+    return root
+
+
+def test_nuscenes_scene_name_given_twice_refused(tmp_path):
+    from bevclassic.builders import build_nuscenes
+
+    def dup(rows):  # a second 'scene-0003', whose keyframes are those of train scene-0001
+        rows.append(dict(rows[0], token="scX", first_sample_token="scene-0001_s0"))
+
+    with pytest.raises(InputError, match="'scene-0003' is the name of records 0 and 2") as e:
+        build_nuscenes(_nus(tmp_path, dup, "scene"), tmp_path / "ds")
+    assert e.value.file.endswith("scene.json") and e.value.key == "[2].name"
+    assert not (tmp_path / "ds" / "samples.jsonl").exists()
+
+
+def test_nuscenes_token_given_twice_refused(tmp_path):
+    from bevclassic.builders import build_nuscenes
+
+    def dup(rows):
+        rows.append(dict(rows[0], translation=[900.0, 250.0, 0.0]))
+
+    with pytest.raises(InputError, match="is the token of records 0 and") as e:
+        build_nuscenes(_nus(tmp_path, dup, "ego_pose"), tmp_path / "ds")
+    assert e.value.file.endswith("ego_pose.json")
+
+
+def test_nuscenes_sample_chain_that_comes_back_refused(tmp_path):
+    from bevclassic.builders import build_nuscenes
+
+    def cycle(rows):
+        for r in rows:
+            if r["token"] == "scene-0003_s2":
+                r["next"] = "scene-0003_s0"
+
+    with pytest.raises(InputError, match="comes back to 'scene-0003_s0'") as e:
+        build_nuscenes(_nus(tmp_path, cycle, "sample"), tmp_path / "ds")
+    assert e.value.file.endswith("sample.json") and e.value.key == "sample(scene-0003_s2).next"
+
+
+@pytest.mark.parametrize("table, edit, key", [
+    ("sample_data", lambda rows: rows[0].pop("calibrated_sensor_token"),
+     "sample_data(sd_LIDAR_TOP_scene-0003_s0).calibrated_sensor_token"),
+    ("ego_pose", lambda rows: rows[0].__setitem__("translation", [float("nan"), 250.0, 0.0]),
+     "ego_pose(ego_scene-0003_s0).translation"),
+    ("ego_pose", lambda rows: rows[0].__setitem__("translation", ["100", "250", "0"]),
+     "ego_pose(ego_scene-0003_s0).translation"),
+    ("ego_pose", lambda rows: rows[0].__setitem__("rotation", [0, 0, 0, 0]), "ego_pose(ego_scene-0003_s0).rotation"),
+    ("ego_pose", lambda rows: rows[0].__setitem__("translation", [100e3, 250e3, 0.0]),
+     "ego_pose(ego_scene-0003_s0).translation"),
+])
+def test_nuscenes_bad_records_named(tmp_path, table, edit, key):
+    from bevclassic.builders import build_nuscenes
+
+    with pytest.raises(InputError) as e:
+        build_nuscenes(_nus(tmp_path, edit, table), tmp_path / "ds")
+    assert e.value.file.endswith(f"{table}.json") and e.value.key == key, str(e.value)

@@ -24,7 +24,7 @@ from ..vector.model import VectorMap
 from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
 
 __all__ = ["SHARED_MAX_PX", "MapStore", "BuildSummary", "RoadSampler", "sample_road_pose", "road_heading",
-           "poses_back_along"]
+           "poses_back_along", "check_inside"]
 
 #: Largest map (pixels per layer) that is written once and shared by all samples.
 SHARED_MAX_PX = 36_000_000
@@ -134,6 +134,18 @@ def _unknown_outside(q: BEVRaster, pose: Pose2D, bounds) -> BEVRaster:
     inside = ((world[..., 0] >= bounds[0]) & (world[..., 0] <= bounds[2]) &
               (world[..., 1] >= bounds[1]) & (world[..., 1] <= bounds[3]))
     return BEVRaster(q.layers, q.classes, q.frame, q.valid & inside)
+
+
+def check_inside(pose: Pose2D, bounds, what: str, *, file, key: str, hint: str) -> None:
+    """Refuse a truth ``pose`` outside the map's ``bounds`` (x0, y0, x1, y1) before its window is drawn (where it
+    was a ValueError traceback), naming ``file`` and ``key``: ``what`` says whose pose it is, ``hint`` the likely
+    cause besides another unit."""
+    x0, y0, x1, y1 = bounds
+    off = math.hypot(max(x0 - pose.x, 0.0, pose.x - x1), max(y0 - pose.y, 0.0, pose.y - y1))
+    if off > 0:
+        raise InputError(f"{what} ({pose.x:.1f}, {pose.y:.1f}) lies {off:.3g} m outside the map's extent "
+                         f"[{x0:.1f}, {y0:.1f}, {x1:.1f}, {y1:.1f}]: poses in millimetres, or {hint}",
+                         file=file, key=key)
 
 
 # --- poses on the road ---------------------------------------------------------------------

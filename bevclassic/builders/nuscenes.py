@@ -16,7 +16,9 @@ Per keyframe (``sample``) of every scene of the split, in scene order:
 * query: the ground-truth BEV raster rendered from the map at the truth (the paper's
   "ground-truth segmentation" upper bound); ``gt_query=False`` leaves only sensors.
 
-Tables read: scene, sample, sample_data, ego_pose, calibrated_sensor, sensor, log.
+Tables read: scene, sample, sample_data, ego_pose, calibrated_sensor, sensor, log. A record without a key the
+builder reads, a token (or a scene name) given twice, a pose that is not finite numbers and a ``next`` chain that
+comes back to a sample are errors naming the table, the record and the key.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ from typing import Callable
 
 import numpy as np
 
+from .._checks import is_finite_number
 from .._io import atomic_write_text, load_json
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import InputError
@@ -36,7 +39,7 @@ from ..geometry import QUERY_M, EgoFrame, Pose2D
 from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.nuscenes import read_nuscenes_map
-from .common import BuildSummary, MapStore
+from .common import BuildSummary, MapStore, check_inside
 
 __all__ = ["build_nuscenes", "scenes_of_split", "quaternion_matrix"]
 
@@ -82,12 +85,18 @@ def quaternion_matrix(q) -> np.ndarray:
 
 
 def _se3(rec: dict, *, file, key) -> np.ndarray:
-    try:
-        m = np.eye(4)
-        m[:3, :3] = quaternion_matrix(rec["rotation"])
-        m[:3, 3] = np.asarray(rec["translation"], float)[:3]
-    except (KeyError, TypeError, ValueError) as e:
-        raise InputError(f"needs translation [x, y, z] and rotation [w, x, y, z] ({e})", file=file, key=key) from None
+    """The 4x4 pose of a record's ``translation`` [x, y, z] and ``rotation`` [w, x, y, z]; ``key`` names the record
+    (``ego_pose(TOKEN)``) in the error: a NaN or a string there ("100") went on as a number, to a traceback."""
+    for field, n in (("translation", 3), ("rotation", 4)):
+        v = rec.get(field)
+        if not (isinstance(v, list) and len(v) == n and all(is_finite_number(x) for x in v)):
+            raise InputError(f"must be {n} finite numbers ({'[x, y, z]' if n == 3 else '[w, x, y, z]'}), got {v!r:.80}",
+                             file=file, key=f"{key}.{field}")
+    if not any(rec["rotation"]):
+        raise InputError(f"is a zero quaternion {rec['rotation']!r}: no rotation", file=file, key=f"{key}.rotation")
+    m = np.eye(4)
+    m[:3, :3] = quaternion_matrix(rec["rotation"])
+    m[:3, 3] = np.asarray(rec["translation"], float)
     return m
 
 
@@ -103,13 +112,36 @@ class _Tables:
             if not isinstance(rows, list):
                 raise InputError("a nuScenes table must be a JSON list of records", file=path)
             self.files[name] = path
-            setattr(self, name, {r["token"]: r for r in rows if isinstance(r, dict) and "token" in r})
+            setattr(self, name, _by_unique(rows, "token", path))
 
     def get(self, table: str, token: str, *, where: str) -> dict:
         rec = getattr(self, table).get(token)
         if rec is None:
             raise InputError(f"{table} token {token!r} does not exist", file=self.files[table], key=where)
         return rec
+
+    def field(self, table: str, rec: dict, key: str):
+        """``rec[key]`` of a record of ``table``, else an error naming the table, the record and the key."""
+        if key not in rec:
+            raise InputError(f"the record has no {key!r}", file=self.files[table],
+                             key=f"{table}({rec.get('token', '?')}).{key}")
+        return rec[key]
+
+
+def _by_unique(rows: list, key: str, path: Path) -> dict:
+    """The records of a table by ``key`` (a token, a scene's name), each once: a value given twice is an error
+    naming both records (the last was kept, silently: a val scene replaced by a train scene of the same name)."""
+    out: dict = {}
+    first: dict = {}
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict) or key not in r:
+            continue
+        v = r[key]
+        if v in out:
+            raise InputError(f"{v!r} is the {key} of records {first[v]} and {i} (counted from 0): which one is meant "
+                             f"cannot be told", file=path, key=f"[{i}].{key}")
+        out[v], first[v] = r, i
+    return out
 
 
 def _link(src: Path, dst: Path, copy: bool) -> None:
@@ -149,7 +181,9 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
     dataroot = Path(dataroot)
     out = Path(out)
     tb = _Tables(dataroot, version)
-    by_name = {s["name"]: s for s in tb.scene.values()}
+    for sc in tb.scene.values():
+        tb.field("scene", sc, "name")
+    by_name = _by_unique(list(tb.scene.values()), "name", tb.files["scene"])
     names = list(scenes) if scenes else scenes_of_split(split, version, list(by_name))
     unknown = [n for n in names if n not in by_name]
     if unknown:
@@ -161,12 +195,16 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
     for sd in tb.sample_data.values():
         if not sd.get("is_key_frame", False):
             continue
-        cs = tb.get("calibrated_sensor", sd["calibrated_sensor_token"], where=f"sample_data({sd['token']})")
-        ch = tb.get("sensor", cs["sensor_token"], where=f"calibrated_sensor({cs['token']})")["channel"]
-        key_sd.setdefault(sd["sample_token"], {})[ch] = sd
+        cs = tb.get("calibrated_sensor", tb.field("sample_data", sd, "calibrated_sensor_token"),
+                    where=f"sample_data({sd['token']})")
+        sensor = tb.get("sensor", tb.field("calibrated_sensor", cs, "sensor_token"),
+                        where=f"calibrated_sensor({cs['token']})")
+        ch = tb.field("sensor", sensor, "channel")
+        key_sd.setdefault(tb.field("sample_data", sd, "sample_token"), {})[ch] = sd
 
     def location(scene) -> str:
-        return tb.get("log", scene["log_token"], where=f"scene({scene['name']}).log_token")["location"]
+        log = tb.get("log", tb.field("scene", scene, "log_token"), where=f"scene({scene['name']}).log_token")
+        return tb.field("log", log, "location")
 
     names.sort(key=lambda n: (location(by_name[n]), n))  # one location's map in memory at a time
     qframe = EgoFrame.square(query_m, resolution)
@@ -198,17 +236,26 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
             token = scene.get("first_sample_token")
             frames: list[tuple[str, Pose2D]] = []
             k = 0
+            chain: set[str] = set()
+            prev = None
             while token:
+                if token in chain:  # the chain went round for ever, writing the same keyframes again and again
+                    raise InputError(f"scene {name}: the sample chain comes back to {token!r}", file=tb.files["sample"],
+                                     key=f"sample({prev}).next")
+                chain.add(token)
                 smp = tb.get("sample", token, where=f"scene({name}) sample chain")
                 sds = key_sd.get(token, {})
                 if "LIDAR_TOP" not in sds:
                     raise InputError(f"sample {token!r} has no LIDAR_TOP keyframe", file=tb.files["sample_data"],
                                      key="sample_token")
                 lsd = sds["LIDAR_TOP"]
-                ego = _se3(tb.get("ego_pose", lsd["ego_pose_token"], where=f"sample_data({lsd['token']})"),
-                           file=tb.files["ego_pose"], key=lsd["ego_pose_token"])
+                ego_token = tb.field("sample_data", lsd, "ego_pose_token")
+                ego = _se3(tb.get("ego_pose", ego_token, where=f"sample_data({lsd['token']})"),
+                           file=tb.files["ego_pose"], key=f"ego_pose({ego_token})")
                 pose = Pose2D.from_matrix(ego)
                 sid = f"{name}_{k:04d}"
+                check_inside(pose, store.bounds, f"sample {token}: the ego pose", file=tb.files["ego_pose"],
+                             key=f"ego_pose({ego_token}).translation", hint="another location's map?")
                 rng = sample_rng(seed, n_written)
                 window = perturbed_window(pose.xy, rng, map_bounds=store.bounds, window_m=window_m,
                                           max_offset_m=max_offset_m, resolution=resolution)
@@ -232,7 +279,7 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
                     progress(1)
                 if max_samples is not None and n_written >= max_samples:
                     break
-                token = smp.get("next") or None
+                prev, token = token, smp.get("next") or None
             if max_samples is not None and n_written >= max_samples:
                 break
     if store is not None:
@@ -243,10 +290,11 @@ def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str 
 def _sensors(tb: _Tables, dataroot: Path, out: Path, sds: dict, copy: bool, cameras: bool) -> dict:
     lsd = sds["LIDAR_TOP"]
     cs = tb.get("calibrated_sensor", lsd["calibrated_sensor_token"], where=f"sample_data({lsd['token']})")
-    rel = "sensors/" + lsd["filename"]
-    _link(dataroot / lsd["filename"], out / rel, copy)
-    entry = {"lidar": rel, "lidar_format": "nuscenes_bin",
-             "T_ego_lidar": _se3(cs, file=tb.files["calibrated_sensor"], key=cs["token"]).tolist()}
+    fn = tb.field("sample_data", lsd, "filename")
+    rel = "sensors/" + fn
+    _link(dataroot / fn, out / rel, copy)
+    T = _se3(cs, file=tb.files["calibrated_sensor"], key=f"calibrated_sensor({cs['token']})")
+    entry = {"lidar": rel, "lidar_format": "nuscenes_bin", "T_ego_lidar": T.tolist()}
     if cameras:
         cams = []
         for ch in CAMERAS:
@@ -258,10 +306,12 @@ def _sensors(tb: _Tables, dataroot: Path, out: Path, sds: dict, copy: bool, came
             if not K:
                 raise InputError("camera without camera_intrinsic", file=tb.files["calibrated_sensor"],
                                  key=ccs["token"])
-            crel = "sensors/" + sd["filename"]
-            _link(dataroot / sd["filename"], out / crel, copy)
+            fn = tb.field("sample_data", sd, "filename")
+            crel = "sensors/" + fn
+            _link(dataroot / fn, out / crel, copy)
             cams.append({"name": ch, "image": crel, "K": np.asarray(K, float).tolist(),
-                         "T_ego_cam": _se3(ccs, file=tb.files["calibrated_sensor"], key=ccs["token"]).tolist()})
+                         "T_ego_cam": _se3(ccs, file=tb.files["calibrated_sensor"],
+                                           key=f"calibrated_sensor({ccs['token']})").tolist()})
         if cams:
             entry["cameras"] = cams
     return entry
