@@ -245,3 +245,64 @@ def test_nuscenes_bad_records_named(tmp_path, table, edit, key):
     with pytest.raises(InputError) as e:
         build_nuscenes(_nus(tmp_path, edit, table), tmp_path / "ds")
     assert e.value.file.endswith(f"{table}.json") and e.value.key == key, str(e.value)
+
+
+# --- AV2 builder: findings 5c (a timestamp given two poses) and 13 (NaN, zero quaternion, millimetres) -------
+@pytest.fixture
+def av2_log(tmp_path):
+    """A copy of the real AV2 log whose pose feather ``edit(columns, i)`` changes (i: the first sweep's row)."""
+    import os
+    from pathlib import Path
+
+    from conftest import real_data
+
+    src = Path(real_data("av2-pit-7fab2350"))
+    pa = pytest.importorskip("pyarrow")
+    pf = pytest.importorskip("pyarrow.feather")
+
+    def make(edit):
+        t = pf.read_table(src / "city_SE3_egovehicle.feather")
+        cols = {k: t.column(k).to_numpy().copy() for k in t.column_names}
+        i = int(np.flatnonzero(cols["timestamp_ns"] == 315966265259836000)[0])
+        cols = edit(cols, i) or cols
+        d = tmp_path / "log"
+        (d / "sensors").mkdir(parents=True)
+        os.symlink(src / "map", d / "map")
+        os.symlink(src / "sensors" / "lidar", d / "sensors" / "lidar")
+        pf.write_feather(pa.table(cols), d / "city_SE3_egovehicle.feather")
+        return d
+    return make
+
+
+def _dup_east(c, i):
+    c = {k: np.r_[v, v[i:i + 1]] for k, v in c.items()}
+    c["tx_m"][-1] += 100
+    return c
+
+
+@pytest.mark.parametrize("edit, key, match", [
+    (_dup_east, "timestamp_ns", "315966265259836000 has 2 poses"),
+    (lambda c, i: c["tx_m"].__setitem__(i, np.nan), "tx_m", "timestamp 315966265259836000 is not a finite"),
+    (lambda c, i: [c[q].__setitem__(i, 0) for q in ("qw", "qx", "qy", "qz")] and None, "qw", "zero quaternion"),
+    (lambda c, i: c["qw"].__setitem__(i, np.nan), "qw", "not a finite number"),
+    (lambda c, i: [c[q].__setitem__(slice(None), c[q] * 1000) for q in ("tx_m", "ty_m", "tz_m")] and None, "tx_m",
+     "outside the map's extent .*millimetres"),
+])
+def test_av2_bad_poses_named(tmp_path, av2_log, edit, key, match):
+    from bevclassic.builders import build_av2
+
+    log = av2_log(edit)
+    with pytest.raises(InputError, match=match) as e:
+        build_av2(log, tmp_path / "ds")
+    assert e.value.file.endswith("city_SE3_egovehicle.feather") and e.value.key == key
+
+
+def test_av2_real_log_poses_unchanged(tmp_path, av2_log):
+    """The real log's truth: the first sweep at x = 5223.81 (the data README), written as before."""
+    import json
+
+    from bevclassic.builders import build_av2
+
+    build_av2(av2_log(lambda c, i: None), tmp_path / "ds")
+    first = json.loads((tmp_path / "ds" / "samples.jsonl").read_text().splitlines()[0])
+    assert first["pose"]["x"] == pytest.approx(5223.81, abs=0.01)

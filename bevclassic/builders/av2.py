@@ -17,6 +17,9 @@ map in the same city frame). Per sweep:
   the previous sweeps' poses, with their exact relative poses, and the previous sweeps themselves as
   ``sensors.lidar_history`` (with the same relative poses, from the log's ego poses), which the ``lidar`` and
   ``fusion`` segmenters accumulate.
+
+A timestamp given two poses, a pose that is not finite, a zero quaternion and a truth outside the log's map are
+errors naming the pose file, the timestamp and the column.
 """
 from __future__ import annotations
 
@@ -35,7 +38,7 @@ from ..geometry import QUERY_M, EgoFrame, Pose2D
 from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.av2 import read_av2_map
-from .common import BuildSummary, MapStore
+from .common import BuildSummary, MapStore, check_inside
 from .nuscenes import quaternion_matrix
 
 __all__ = ["build_av2", "read_av2_poses", "av2_sweeps"]
@@ -58,6 +61,7 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
             if missing:
                 raise InputError(f"missing column(s) {missing}", file=feather, key=missing[0])
             cols = {c: t.column(c).to_numpy() for c in need}
+            _check_pose_columns(cols, feather)
             out = {}
             for i, ts in enumerate(cols["timestamp_ns"]):
                 m = np.eye(4)
@@ -68,11 +72,38 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
     if derived.is_file():
         d = load_json(derived, what="sweep poses")  # malformed, too deep, non-UTF-8: named
         try:
-            return {int(ts): np.asarray(v["city_SE3_egovehicle"], float) for ts, v in d["sweeps"].items()}
+            out = {int(ts): np.asarray(v["city_SE3_egovehicle"], float) for ts, v in d["sweeps"].items()}
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise InputError(f"cannot read sweep poses ({type(e).__name__}: {e})", file=derived) from None
+        for ts, m in out.items():
+            if m.shape != (4, 4) or not np.isfinite(m).all():
+                raise InputError(f"must be a 4x4 matrix of finite numbers, got shape {m.shape}", file=derived,
+                                 key=f"sweeps.{ts}.city_SE3_egovehicle")
+        return out
     raise InputError("no ego poses: need city_SE3_egovehicle.feather (with pyarrow) or "
                      "derived/sweep_poses.json", file=feather)
+
+
+def _check_pose_columns(cols: dict[str, np.ndarray], feather: Path) -> None:
+    """Refuse a timestamp given twice (the last pose was taken: a truth moved 100 m, silently), a pose value that is
+    not a finite number and a zero quaternion (tracebacks), naming the file, the timestamp and the column."""
+    ts = cols["timestamp_ns"]
+    uniq, counts = np.unique(ts, return_counts=True)
+    if (counts > 1).any():
+        twice = int(uniq[counts > 1][0])
+        raise InputError(f"{twice} has {int(counts[counts > 1][0])} poses: which one is meant cannot be told",
+                         file=feather, key="timestamp_ns")
+    for c in ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"):
+        v = np.asarray(cols[c])
+        bad = ~np.isfinite(v.astype(float)) if v.dtype.kind in "iuf" else np.ones(len(v), bool)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"the pose of timestamp {int(ts[i])} is not a finite number ({v[i]!r})", file=feather,
+                             key=c)
+    zero = np.all(np.c_[cols["qw"], cols["qx"], cols["qy"], cols["qz"]] == 0, axis=1)
+    if zero.any():
+        raise InputError(f"the pose of timestamp {int(ts[np.flatnonzero(zero)[0]])} has a zero quaternion: no rotation",
+                         file=feather, key="qw")
 
 
 def av2_sweeps(logdir: str | Path) -> list[int]:
@@ -124,6 +155,9 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
         raise InputError("no map/log_map_archive_*.json in the log", file=logdir / "map")
     vmap = read_av2_map(maps[0])
     poses = read_av2_poses(logdir)
+    poses_file = logdir / "city_SE3_egovehicle.feather"
+    if not poses_file.is_file():
+        poses_file = logdir / "derived" / "sweep_poses.json"
     stamps = np.array(sorted(poses), np.int64)
     sweeps = av2_sweeps(logdir)
     qframe = EgoFrame.square(query_m, resolution)
@@ -140,6 +174,9 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
             T = _pose_at(poses, stamps, ts, max_pose_gap_ns, logdir / "city_SE3_egovehicle.feather")
             pose = Pose2D.from_matrix(T)
             sid = f"{log}_{ts}"
+            check_inside(pose, store.bounds, f"sweep {ts}: the ego pose", file=poses_file,
+                         key="tx_m" if poses_file.suffix == ".feather" else f"sweeps.{ts}.city_SE3_egovehicle",
+                         hint="another log's map?")
             window = perturbed_window(pose.xy, sample_rng(seed, i), map_bounds=store.bounds,
                                       window_m=window_m, max_offset_m=max_offset_m, resolution=resolution)
             map_rel, _ = store.map_for(sid, window)
