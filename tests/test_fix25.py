@@ -91,7 +91,7 @@ def test_cloud_of_zeros_or_byteswapped_refused(tmp_path):
     xyz = (xyz * 8).round() / 8  # short mantissas (as a real sweep's) byte-swap into denormals, ~1e-38 m
     np.c_[xyz, inten].astype(">f4").tofile(tmp_path / "be.bin")
     for f in ("zeros.bin", "be.bin"):
-        with pytest.raises(InputError, match="within 0.001 m of one point") as e:
+        with pytest.raises(InputError, match="within 0.001 m of the sensor") as e:
             read_point_cloud(tmp_path / f)
         assert e.value.file.endswith(f)
     np.c_[xyz, inten].astype("<f4").tofile(tmp_path / "le.bin")  # the same sweep in its byte order reads

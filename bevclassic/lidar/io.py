@@ -50,8 +50,8 @@ _RECORD_FLOATS = {"nuscenes_bin": 5, "kitti_bin": 4}
 # seen only in its values): ranges of automotive lidars are < 300 m, intensities 0-1 (KITTI),
 # 0-255 (nuScenes, AV2) or 16-bit (Ouster), lasers < 128
 _MAX_COORD_M = 500.0
-#: the least extent of a sweep's points: byte-swapped float32 (denormals, ~1e-38 m) or a file of zeros lie within it
-_MIN_SPREAD_M = 1e-3
+#: no lidar return lies this close to the sensor: byte-swapped float32 (denormals, ~1e-38 m) and a file of zeros do
+_MIN_REACH_M = 1e-3
 _MAX_INTENSITY = 65535.0
 _MAX_RING = 127
 
@@ -308,10 +308,11 @@ def _clean(path, xyz, inten, ring, min_points, *, inten_key: str = "intensity") 
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
                          f"dropped); at least {min_points} are needed", file=path)
-    spread = float(np.ptp(xyz[finite], axis=0).max()) if finite.any() else math.inf
-    if spread < _MIN_SPREAD_M:  # a sweep spans metres: zeros (a file preallocated, never filled) or denormals
-        raise InputError(f"all {int(finite.sum())} points lie within {_MIN_SPREAD_M:g} m of one point "
-                         f"({xyz[finite][0].tolist()}): a file of zeros, or another byte order / format?", file=path)
+    reach = float(np.abs(xyz[finite]).max()) if finite.any() else math.inf
+    if reach < _MIN_REACH_M:  # no return comes from the sensor itself: zeros (a file preallocated, never filled)
+        raise InputError(f"all {int(finite.sum())} points lie within {_MIN_REACH_M:g} m of the sensor (the origin; "
+                         f"e.g. {xyz[finite][0].tolist()}): a file of zeros, or another byte order / format?",
+                         file=path)
     far = np.abs(xyz[finite]).max(axis=1) > _MAX_COORD_M
     if far.size and far.mean() > 0.5:  # no sweep is mostly beyond any lidar's range: another unit or a world frame
         raise InputError(f"{int(far.sum())} of {int(finite.sum())} points lie more than {_MAX_COORD_M:g} m from the "
