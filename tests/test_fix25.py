@@ -306,3 +306,47 @@ def test_av2_real_log_poses_unchanged(tmp_path, av2_log):
     build_av2(av2_log(lambda c, i: None), tmp_path / "ds")
     first = json.loads((tmp_path / "ds" / "samples.jsonl").read_text().splitlines()[0])
     assert first["pose"]["x"] == pytest.approx(5223.81, abs=0.01)
+
+
+# --- CLI: finding 21 (usage errors exit 2), 16 (--frames bounded), 13 (--split a choice) ----------------------
+def _exit_code(argv) -> int:
+    from bevclassic.cli import main
+
+    try:
+        return main(argv)
+    except SystemExit as e:  # argparse's own usage errors
+        return e.code
+
+
+@pytest.fixture
+def karlsruhe():
+    from conftest import real_data
+
+    return str(real_data("lanelet2-karlsruhe") / "mapping_example.osm")
+
+
+def test_dataset_usage_errors_exit_2(tmp_path, karlsruhe, capsys):
+    from conftest import real_data
+
+    av2 = str(real_data("av2-pit-7fab2350"))
+    for extra in (["--res", "nan"], ["--max-raster-mb", "-5"]):
+        assert _exit_code(["dataset", "from-map", karlsruhe, "--samples", "2", "--out", str(tmp_path / "a")]
+                          + extra) == 2, extra
+    assert _exit_code(["dataset", "av2", av2, "--out", str(tmp_path / "b"), "--res", "-1"]) == 2
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_bev_usage_errors_exit_2(tmp_path, capsys):
+    xyz, inten, _ = _sweep()
+    np.save(tmp_path / "sw.npy", np.c_[xyz, inten])
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    sw = str(tmp_path / "sw.npy")
+    for argv in ([str(ds), "--out", str(tmp_path / "x1")], [sw, "--out", str(tmp_path / "x2"), "--id", "foo"],
+                 [sw, "--out", str(tmp_path / "x3"), "--format", "xyz"],
+                 [sw, "--out", str(tmp_path / "x4"), "--T", "[[1,0],[0,1]]"],
+                 [sw, "--out", str(tmp_path / "x5"), "--T", "nope.json"]):
+        assert _exit_code(["bev"] + argv) == 2, argv
+    assert not any((tmp_path / f"x{i}").exists() for i in range(1, 6))
+    assert _exit_code(["bev", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x6")]) == 1  # bad data: 1
+    assert _exit_code(["bev", sw, "--out", str(tmp_path / "x7"), "-q"]) == 0

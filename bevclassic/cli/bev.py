@@ -28,6 +28,9 @@ import numpy as np
 
 from . import add_verbosity, failed, non_negative_int, path
 
+#: bevclassic.lidar.io.LIDAR_FORMATS, as a literal (--help imports no reader)
+LIDAR_FORMATS = ("nuscenes_bin", "kitti_bin", "npy", "npz", "pcd", "ply", "feather")
+
 
 def _camera_hooks():
     """The camera package's optional (arguments, panels) hooks, or (None, None)."""
@@ -47,7 +50,7 @@ def add_arguments(p):
 
     add_allow_outside(p)
     p.add_argument("--out", type=path, required=True, help="output folder")
-    p.add_argument("--format", default=None,
+    p.add_argument("--format", default=None, choices=LIDAR_FORMATS,
                    help="lidar format of a file: nuscenes_bin, kitti_bin, npy, npz, pcd, ply, feather "
                         "(default: from the file name)")
     p.add_argument("--T", default=None,
@@ -96,8 +99,74 @@ def _stat_pictures(result) -> dict[str, np.ndarray]:
     return pics
 
 
-def _load_input(args):
-    """(SensorInput, sample id or file stem)."""
+def _check_arguments(args):
+    """The sensor -> ego matrix of ``--T`` (None without it), after checking the arguments against the source:
+    an InputError for a command-line mistake, which :func:`run` reports as a usage error (exit 2)."""
+    from ..errors import InputError
+
+    src = Path(args.source)
+    if src.is_dir():
+        if not args.id:
+            raise InputError("a dataset folder needs --id SAMPLE_ID", file=src)
+        given = [flag for flag, v in (("--T", args.T), ("--format", args.format)) if v]
+        if given:  # they were ignored: the sample's own T_ego_lidar / lidar_format were used without a word
+            raise InputError(f"{' and '.join(given)} apply to a point-cloud file; a dataset sample's lidar_format "
+                             f"and T_ego_lidar come from its samples.jsonl line", file=src)
+        return None
+    if not src.exists():
+        return None  # said by _load_input: a missing input is bad data, not a usage error
+    if args.id:
+        raise InputError(f"--id {args.id} names a sample of a dataset folder; {src.name} is a point-cloud file",
+                         file=src)
+    if args.history:  # it was ignored: a file is one sweep, with no sensors.lidar_history to accumulate
+        raise InputError(f"--history {args.history} accumulates a dataset sample's sensors.lidar_history; "
+                         f"{src.name} is one sweep", file=src)
+    if not args.T:
+        return None
+    from .._io import json_loads
+
+    where = "--T"
+    taken = "--T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only that matrix"
+
+    def parse(text: str):  # (the value, None), or (None, the JSON error)
+        try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
+            return json_loads(text), None
+        except json.JSONDecodeError as e:
+            return None, e
+        except RecursionError:
+            raise InputError(f"{where} is nested too deeply") from None
+
+    # JSON text first, whatever it starts with: an inline {"T_ego_lidar": ...} (or 1) was "no such file"
+    value, bad = parse(args.T)
+    if bad is not None and not args.T.lstrip().startswith(("[", "{")):  # no JSON text: a file's name
+        if not Path(args.T).is_file():  # a mistyped file name was "not valid JSON: Expecting value"
+            looks_like_path = args.T.lower().endswith(".json") or "/" in args.T or "\\" in args.T
+            raise InputError(f"--T {args.T}: " + ("no such file" if looks_like_path else "not a JSON matrix "
+                                                  "and no such file") + f"; {taken}")
+        where = f"--T {args.T}"
+        try:
+            value, bad = parse(Path(args.T).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError) as e:
+            raise InputError(f"{where}: cannot read the file ({e})") from None
+    if bad is not None:
+        raise InputError(f"{where} is not valid JSON ({bad}); {taken}")
+    if isinstance(value, dict):  # a calibration record, {"T_ego_lidar": ...} or the like
+        keys = ", ".join(list(map(str, value))[:5]) or "none"
+        raise InputError(f"{where}: holds a JSON object (keys: {keys}), not a matrix; {taken}")
+    from ..geometry import rigid_transform_problem
+
+    # checked here, naming the option: the reader names the dataset's key (sensors.T_ego_lidar)
+    try:
+        problem = rigid_transform_problem(value)
+    except (TypeError, ValueError):  # ragged rows, strings
+        problem = "must be a finite 4x4 matrix of numbers"
+    if problem:
+        raise InputError(f"{where}: {problem}")
+    return value
+
+
+def _load_input(args, T):
+    """(SensorInput, sample id or file stem); ``T`` the checked ``--T`` of a point-cloud file."""
     from ..errors import InputError
     from ..stages import SensorInput
 
@@ -105,12 +174,6 @@ def _load_input(args):
     if src.is_dir():
         from ..dataset import Dataset
 
-        if not args.id:
-            raise InputError("a dataset folder needs --id SAMPLE_ID", file=src)
-        given = [flag for flag, v in (("--T", args.T), ("--format", args.format)) if v]
-        if given:  # they were ignored: the sample's own T_ego_lidar / lidar_format were used without a word
-            raise InputError(f"{' and '.join(given)} apply to a point-cloud file; a dataset sample's lidar_format "
-                             f"and T_ego_lidar come from its samples.jsonl line", file=src)
         ds = Dataset(src, allow_outside=args.allow_outside_paths)
         sample = ds[args.id]
         if not sample.sensors or "lidar" not in sample.sensors:
@@ -119,56 +182,11 @@ def _load_input(args):
         return SensorInput(sample.sensors, dict(sample.context), src), sample.id
     if not src.exists():
         raise InputError("no such file or dataset folder", file=src)
-    if args.id:
-        raise InputError(f"--id {args.id} names a sample of a dataset folder; {src.name} is a point-cloud file",
-                         file=src)
-    if args.history:  # it was ignored: a file is one sweep, with no sensors.lidar_history to accumulate
-        raise InputError(f"--history {args.history} accumulates a dataset sample's sensors.lidar_history; "
-                         f"{src.name} is one sweep", file=src)
     sensors = {"lidar": src.name}
     if args.format:
         sensors["lidar_format"] = args.format
-    if args.T:
-        from .._io import json_loads
-
-        where = "--T"
-        taken = "--T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only that matrix"
-
-        def parse(text: str):  # (the value, None), or (None, the JSON error)
-            try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
-                return json_loads(text), None
-            except json.JSONDecodeError as e:
-                return None, e
-            except RecursionError:
-                raise InputError(f"{where} is nested too deeply") from None
-
-        # JSON text first, whatever it starts with: an inline {"T_ego_lidar": ...} (or 1) was "no such file"
-        value, bad = parse(args.T)
-        if bad is not None and not args.T.lstrip().startswith(("[", "{")):  # no JSON text: a file's name
-            if not Path(args.T).is_file():  # a mistyped file name was "not valid JSON: Expecting value"
-                looks_like_path = args.T.lower().endswith(".json") or "/" in args.T or "\\" in args.T
-                raise InputError(f"--T {args.T}: " + ("no such file" if looks_like_path else "not a JSON matrix "
-                                                      "and no such file") + f"; {taken}")
-            where = f"--T {args.T}"
-            try:
-                value, bad = parse(Path(args.T).read_text(encoding="utf-8"))
-            except (OSError, UnicodeDecodeError) as e:
-                raise InputError(f"{where}: cannot read the file ({e})") from None
-        if bad is not None:
-            raise InputError(f"{where} is not valid JSON ({bad}); {taken}")
-        sensors["T_ego_lidar"] = value
-        if isinstance(sensors["T_ego_lidar"], dict):  # a calibration record, {"T_ego_lidar": ...} or the like
-            keys = ", ".join(list(map(str, sensors["T_ego_lidar"]))[:5]) or "none"
-            raise InputError(f"{where}: holds a JSON object (keys: {keys}), not a matrix; {taken}")
-        from ..geometry import rigid_transform_problem
-
-        # checked here, naming the option: the reader names the dataset's key (sensors.T_ego_lidar)
-        try:
-            problem = rigid_transform_problem(sensors["T_ego_lidar"])
-        except (TypeError, ValueError):  # ragged rows, strings
-            problem = "must be a finite 4x4 matrix of numbers"
-        if problem:
-            raise InputError(f"{where}: {problem}")
+    if T is not None:
+        sensors["T_ego_lidar"] = T
     stem = src.name.split(".")[0]
     return SensorInput(sensors, {}, src.parent), stem
 
@@ -177,9 +195,15 @@ def run(args) -> int:
     from .._io import check_out_dir, check_own_folder, own_folder_lock, remove_stale, writing_own_folder
     from ..config import parse_overrides
 
+    from ..errors import InputError
+
     out = check_out_dir(args.out)
     check_own_folder(out, "bev.json", "bev output folder")  # before the folder and its lock are made
-    inputs, name = _load_input(args)  # the arguments checked (no folder made for a wrong one); read below
+    try:  # a command-line mistake is a usage error (exit 2), and no folder is made for it
+        T = _check_arguments(args)
+    except InputError as e:
+        return failed(args, str(e), 2)
+    inputs, name = _load_input(args, T)  # read below
     if getattr(args, "camera_set", None) and not inputs.sensors.get("cameras"):
         # the camera section runs only for a sample with cameras: the options (a typo too) were ignored;
         # a usage error (exit 2), as a bad --camera-set key is
