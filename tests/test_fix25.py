@@ -350,3 +350,19 @@ def test_bev_usage_errors_exit_2(tmp_path, capsys):
     assert not any((tmp_path / f"x{i}").exists() for i in range(1, 6))
     assert _exit_code(["bev", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x6")]) == 1  # bad data: 1
     assert _exit_code(["bev", sw, "--out", str(tmp_path / "x7"), "-q"]) == 0
+
+
+def test_from_map_frames_bounded(tmp_path, karlsruhe, capsys):
+    from bevclassic.builders import build_from_map
+    from bevclassic.builders.from_map import MAX_FRAMES
+    from bevclassic.cli.dataset import MAX_FRAMES as CLI_MAX_FRAMES
+    from bevclassic.vector import make_area, VectorMap
+
+    assert CLI_MAX_FRAMES == MAX_FRAMES
+    assert _exit_code(["dataset", "from-map", karlsruhe, "--samples", "2", "--out", str(tmp_path / "x"),
+                       "--frames", "1000000"]) == 2
+    assert "expected at most 100 frames" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    road = VectorMap((make_area([(0, 0), (300, 0), (300, 8), (0, 8)], id="r", cls="drivable_area"),))
+    with pytest.raises(ValueError, match="frames must be a whole number from 1 to 100"):
+        build_from_map(road, tmp_path / "y", samples=1, frames=MAX_FRAMES + 1)
+    assert not (tmp_path / "y").exists()

@@ -29,9 +29,12 @@ from ..synth.search_window import perturbed_window, sample_rng
 from ..vector.model import VectorMap
 from .common import BuildSummary, MapStore, RoadSampler, poses_back_along, sample_road_pose
 
-__all__ = ["build_from_map", "check_cell_m"]
+__all__ = ["build_from_map", "check_cell_m", "MAX_FRAMES"]
 
 _POSE, _CORRUPT, _HISTORY = 0, 1, 2
+#: the most frames a sample has: history frames ``step_m`` apart (5 m: 100 reach 500 m, a search window's edge);
+#: without a bound ``frames=1000000`` wrote PNGs until the disk or the memory ran out
+MAX_FRAMES = 100
 
 
 def check_cell_m(cell_m, resolution: float, map_mode: str = "auto", *, key: str = "cell_m") -> None:
@@ -63,7 +66,7 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     seed : dataset seed.
     resolution, window_m, max_offset_m, query_m : the paper's protocol (0.5 m/px, 500 m
         window, +-200 m offset, 100 m query).
-    frames : 1 = no history; K > 1 = K - 1 history frames ``step_m`` apart.
+    frames : 1 = no history; K > 1 = K - 1 history frames ``step_m`` apart (at most :data:`MAX_FRAMES`).
     map_mode : "auto" | "shared" | "per-sample" (see :class:`~.common.MapStore`).
     name : base name of the map files (default: the map file's stem).
     cell_m : None for the paper's 500 m windows of 10 x 10 cells; metres for whole-map samples
@@ -74,8 +77,8 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
 
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
-        raise ValueError(f"frames must be a positive integer, got {frames!r}")
+    if isinstance(frames, bool) or not isinstance(frames, int) or not 1 <= frames <= MAX_FRAMES:
+        raise ValueError(f"frames must be a whole number from 1 to {MAX_FRAMES}, got {frames!r}")
     lv = for_context(level)  # validates the name
     check_cell_m(cell_m, resolution, map_mode)
     # refuse an impossible raster before anything is written (a re-run must not find a torn dataset)

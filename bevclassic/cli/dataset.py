@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 import time
 
-from . import failed, non_negative_int, path, positive_int
+from . import failed, non_negative_int, path, positive_int, whole_number
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
 MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
@@ -42,7 +42,8 @@ def add_arguments(p):
     f.add_argument("--samples", type=positive_int, required=True, help="number of samples")
     f.add_argument("--level", choices=("clean", "noisy", "hard"), default="clean",
                    help="query corruption level (default clean)")
-    f.add_argument("--frames", type=positive_int, default=1, help="frames per sample (1 = no history)")
+    f.add_argument("--frames", type=_frames, default=1,
+                   help=f"frames per sample (1 = no history, at most {MAX_FRAMES}: history frames are 5 m apart)")
     f.add_argument("--map-mode", choices=("auto", "shared", "per-sample"), default="auto",
                    help="one shared map or a crop per sample (auto: shared when the map is small)")
     f.add_argument("--name", default=None, help="map/sample name prefix (default: the map file's stem)")
@@ -70,6 +71,17 @@ def add_arguments(p):
                         help="refuse rasters above this many MiB (default 2048, or $BEVCLASSIC_MAX_RASTER_MB)")
         if sp is not f:
             sp.add_argument("--copy-sensors", action="store_true", help="copy sensor files instead of symlinking")
+
+
+#: bevclassic.builders.from_map.MAX_FRAMES, as a literal (--help imports no builder)
+MAX_FRAMES = 100
+
+
+def _frames(text: str) -> int:
+    """argparse type of --frames: a positive integer of at most :data:`MAX_FRAMES`."""
+    positive_int(text)
+    return whole_number(text, f"at most {MAX_FRAMES} frames (history frames 5 m apart: {MAX_FRAMES} reach "
+                        f"{5 * MAX_FRAMES} m)", lo=1, hi=MAX_FRAMES)
 
 
 def _name_too_long(args) -> str | None:
