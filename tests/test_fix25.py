@@ -336,22 +336,6 @@ def test_dataset_usage_errors_exit_2(tmp_path, karlsruhe, capsys):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
-def test_bev_usage_errors_exit_2(tmp_path, capsys):
-    xyz, inten, _ = _sweep()
-    np.save(tmp_path / "sw.npy", np.c_[xyz, inten])
-    ds = tmp_path / "ds"
-    ds.mkdir()
-    sw = str(tmp_path / "sw.npy")
-    for argv in ([str(ds), "--out", str(tmp_path / "x1")], [sw, "--out", str(tmp_path / "x2"), "--id", "foo"],
-                 [sw, "--out", str(tmp_path / "x3"), "--format", "xyz"],
-                 [sw, "--out", str(tmp_path / "x4"), "--T", "[[1,0],[0,1]]"],
-                 [sw, "--out", str(tmp_path / "x5"), "--T", "nope.json"]):
-        assert _exit_code(["bev"] + argv) == 2, argv
-    assert not any((tmp_path / f"x{i}").exists() for i in range(1, 6))
-    assert _exit_code(["bev", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x6")]) == 1  # bad data: 1
-    assert _exit_code(["bev", sw, "--out", str(tmp_path / "x7"), "-q"]) == 0
-
-
 def test_from_map_frames_bounded(tmp_path, karlsruhe, capsys):
     from bevclassic.builders import build_from_map
     from bevclassic.builders.from_map import MAX_FRAMES
@@ -366,3 +350,25 @@ def test_from_map_frames_bounded(tmp_path, karlsruhe, capsys):
     with pytest.raises(ValueError, match="frames must be a whole number from 1 to 100"):
         build_from_map(road, tmp_path / "y", samples=1, frames=MAX_FRAMES + 1)
     assert not (tmp_path / "y").exists()
+
+
+def test_nuscenes_split_is_a_choice(tmp_path, capsys):
+    assert _exit_code(["dataset", "nuscenes", "--dataroot", str(_nus(tmp_path)), "--out", str(tmp_path / "o"),
+                       "--split", "foo"]) == 2
+    assert "invalid choice: 'foo'" in capsys.readouterr().err
+
+
+def test_bev_usage_errors_exit_2(tmp_path, capsys):
+    xyz, inten, _ = _sweep()
+    np.save(tmp_path / "sw.npy", np.c_[xyz, inten])
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    sw = str(tmp_path / "sw.npy")
+    for argv in ([str(ds), "--out", str(tmp_path / "x1")], [sw, "--out", str(tmp_path / "x2"), "--id", "foo"],
+                 [sw, "--out", str(tmp_path / "x3"), "--format", "xyz"],
+                 [sw, "--out", str(tmp_path / "x4"), "--T", "[[1,0],[0,1]]"],
+                 [sw, "--out", str(tmp_path / "x5"), "--T", "nope.json"]):
+        assert _exit_code(["bev"] + argv) == 2, argv
+    assert not any((tmp_path / f"x{i}").exists() for i in range(1, 6))
+    assert _exit_code(["bev", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x6")]) == 1  # bad data: 1
+    assert _exit_code(["bev", sw, "--out", str(tmp_path / "x7"), "-q"]) == 0

@@ -23,7 +23,8 @@ def add_arguments(p):
     n = sub.add_parser("nuscenes", help=text, description=text)
     n.add_argument("--dataroot", type=path, required=True, help="nuScenes root (tables, samples/, maps/expansion/)")
     n.add_argument("--version", default="v1.0-trainval", help="tables version (default v1.0-trainval)")
-    n.add_argument("--split", default="val", help="val, train, mini_val, mini_train or all (default val)")
+    n.add_argument("--split", default="val", choices=("val", "train", "mini_val", "mini_train", "all"),
+                   help="val, train, mini_val, mini_train or all (default val)")
     n.add_argument("--scenes", nargs="+", default=None, help="explicit scene names instead of the split")
     n.add_argument("--history", type=non_negative_int, default=None,
                    help="ground-truth query frames at the previous keyframes of the scene, per sample (default 2; "
