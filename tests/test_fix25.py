@@ -366,9 +366,8 @@ def test_bev_usage_errors_exit_2(tmp_path, capsys):
     sw = str(tmp_path / "sw.npy")
     for argv in ([str(ds), "--out", str(tmp_path / "x1")], [sw, "--out", str(tmp_path / "x2"), "--id", "foo"],
                  [sw, "--out", str(tmp_path / "x3"), "--format", "xyz"],
-                 [sw, "--out", str(tmp_path / "x4"), "--T", "[[1,0],[0,1]]"],
-                 [sw, "--out", str(tmp_path / "x5"), "--T", "nope.json"]):
+                 [sw, "--out", str(tmp_path / "x4"), "--history", "2"]):
         assert _exit_code(["bev"] + argv) == 2, argv
-    assert not any((tmp_path / f"x{i}").exists() for i in range(1, 6))
+    assert not any((tmp_path / f"x{i}").exists() for i in range(1, 5))
     assert _exit_code(["bev", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x6")]) == 1  # bad data: 1
     assert _exit_code(["bev", sw, "--out", str(tmp_path / "x7"), "-q"]) == 0

@@ -99,9 +99,10 @@ def _stat_pictures(result) -> dict[str, np.ndarray]:
     return pics
 
 
-def _check_arguments(args):
-    """The sensor -> ego matrix of ``--T`` (None without it), after checking the arguments against the source:
-    an InputError for a command-line mistake, which :func:`run` reports as a usage error (exit 2)."""
+def _check_arguments(args) -> None:
+    """Check the arguments against the source: an InputError for a command-line mistake, which :func:`run`
+    reports as a usage error (exit 2). (A bad ``--T`` is said by :func:`_load_input`, exit 1 as before: it may
+    name a calibration file.)"""
     from ..errors import InputError
 
     src = Path(args.source)
@@ -112,17 +113,20 @@ def _check_arguments(args):
         if given:  # they were ignored: the sample's own T_ego_lidar / lidar_format were used without a word
             raise InputError(f"{' and '.join(given)} apply to a point-cloud file; a dataset sample's lidar_format "
                              f"and T_ego_lidar come from its samples.jsonl line", file=src)
-        return None
+        return
     if not src.exists():
-        return None  # said by _load_input: a missing input is bad data, not a usage error
+        return  # said by _load_input: a missing input is bad data, not a usage error
     if args.id:
         raise InputError(f"--id {args.id} names a sample of a dataset folder; {src.name} is a point-cloud file",
                          file=src)
     if args.history:  # it was ignored: a file is one sweep, with no sensors.lidar_history to accumulate
         raise InputError(f"--history {args.history} accumulates a dataset sample's sensors.lidar_history; "
                          f"{src.name} is one sweep", file=src)
-    if not args.T:
-        return None
+
+
+def _parse_T(args):
+    """The sensor -> ego matrix of ``--T`` (a point-cloud file's), or an InputError naming the option."""
+    from ..errors import InputError
     from .._io import json_loads
 
     where = "--T"
@@ -165,8 +169,8 @@ def _check_arguments(args):
     return value
 
 
-def _load_input(args, T):
-    """(SensorInput, sample id or file stem); ``T`` the checked ``--T`` of a point-cloud file."""
+def _load_input(args):
+    """(SensorInput, sample id or file stem), the arguments checked by :func:`_check_arguments`."""
     from ..errors import InputError
     from ..stages import SensorInput
 
@@ -185,8 +189,8 @@ def _load_input(args, T):
     sensors = {"lidar": src.name}
     if args.format:
         sensors["lidar_format"] = args.format
-    if T is not None:
-        sensors["T_ego_lidar"] = T
+    if args.T:
+        sensors["T_ego_lidar"] = _parse_T(args)
     stem = src.name.split(".")[0]
     return SensorInput(sensors, {}, src.parent), stem
 
@@ -200,10 +204,10 @@ def run(args) -> int:
     out = check_out_dir(args.out)
     check_own_folder(out, "bev.json", "bev output folder")  # before the folder and its lock are made
     try:  # a command-line mistake is a usage error (exit 2), and no folder is made for it
-        T = _check_arguments(args)
+        _check_arguments(args)
     except InputError as e:
         return failed(args, str(e), 2)
-    inputs, name = _load_input(args, T)  # read below
+    inputs, name = _load_input(args)  # read below
     if getattr(args, "camera_set", None) and not inputs.sensors.get("cameras"):
         # the camera section runs only for a sample with cameras: the options (a typo too) were ignored;
         # a usage error (exit 2), as a bad --camera-set key is
