@@ -371,3 +371,36 @@ def test_bev_usage_errors_exit_2(tmp_path, capsys):
     assert not any((tmp_path / f"x{i}").exists() for i in range(1, 5))
     assert _exit_code(["bev", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x6")]) == 1  # bad data: 1
     assert _exit_code(["bev", sw, "--out", str(tmp_path / "x7"), "-q"]) == 0
+
+
+# --- finding 17: a lon/lat GeoJSON took ~27 times its size in memory ------------------------------------------
+def test_lonlat_geojson_memory_and_projection(tmp_path):
+    import json
+    import tracemalloc
+
+    from bevclassic.geodesy import projection_for
+    from bevclassic.vector.geojson import read_geojson
+
+    rng = np.random.default_rng(0)
+    feats, rings = [], []
+    t = np.linspace(0, 2 * np.pi, 60)
+    for _ in range(400):
+        x0, y0 = rng.uniform(24.9, 24.96), rng.uniform(60.15, 60.2)
+        r = [[round(x0 + 1e-4 * np.cos(a), 7), round(y0 + 5e-5 * np.sin(a), 7)] for a in t]
+        r[-1] = r[0]
+        rings.append(r)
+        feats.append({"type": "Feature", "properties": {"layer": "walkway"},
+                      "geometry": {"type": "Polygon", "coordinates": [r]}})
+    path = tmp_path / "ll.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    read_geojson(path)  # imports and caches out of the measure
+    tracemalloc.start()
+    m = read_geojson(path)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 14 * path.stat().st_size, peak / path.stat().st_size  # the parsed JSON alone is ~8x; was 23x
+    a = np.array([p for r in rings for p in r])
+    proj = projection_for(a[:, 1], a[:, 0])
+    for f, r in zip(m.features, rings):  # every vertex where the projection puts it
+        r = np.array(r)[:-1]
+        np.testing.assert_array_equal(np.asarray(f.geometry.exterior.coords)[:-1], proj.forward(r[:, 1], r[:, 0]))

@@ -237,9 +237,12 @@ def _positions(items):
             yield from walk(g["coordinates"], _at(gkey, "coordinates"))
 
 
-def _all_points(items) -> list:
-    """The [x, y] positions of :func:`_positions`."""
-    return [p for _, p in _positions(items)]
+def _all_points(items):
+    """The [x, y] positions of :func:`_positions` as one (N, 2) float array (no list per position: a city's
+    millions of positions took ~100 bytes each as lists)."""
+    import numpy as np
+
+    return np.fromiter((v for _, p in _positions(items) for v in p), float).reshape(-1, 2)
 
 
 def _not_lonlat(items, path) -> InputError | None:
@@ -276,8 +279,8 @@ def _projector(d, items, path, wgs84):
 
     from ..geodesy import looks_like_lonlat, projection_for
 
-    pts = [p for p in _all_points(items) if len(p) >= 2]
-    a = np.asarray(pts, float).reshape(-1, 2) if pts else np.zeros((0, 2))
+    raw = _all_points(items)
+    a = raw
     crs_name, pre = _crs_name(d), None
     if wgs84 is None and crs_name is not None:
         from pyproj import CRS
@@ -306,7 +309,7 @@ def _projector(d, items, path, wgs84):
             unit = crs.axis_info[0]
             f = unit.unit_conversion_factor
             if abs(f - 1.0) > 1e-12:  # a State Plane zone in US survey feet
-                return _nested(lambda c: [float(v) * f for v in c[:2]], f"x{f:.10g}", None, path), (
+                return _nested(lambda rows, i0: rows * f, f"x{f:.10g}", None, path), (
                     f"crs {crs_name}: coordinates in {unit.unit_name} scaled to metres "
                     f"(x {unit.unit_conversion_factor:.10g})")
             wgs84, how = False, f"crs {crs_name}: coordinates read as metres as given"
@@ -329,22 +332,46 @@ def _projector(d, items, path, wgs84):
         raise problem or InputError("coordinates are not longitude/latitude degrees (outside +-180 / +-90)",
                                     file=path)
     proj = projection_for(a[:, 1], a[:, 0])
-    # one vectorized pyproj call for every point of the file, looked up per vertex
-    table = dict(zip(map(tuple, np.asarray(pts, float)[:, :2].tolist()), proj.forward(a[:, 1], a[:, 0]).tolist()))
-    return _nested(lambda c: table[(float(c[0]), float(c[1]))], proj.name, proj, path), how
+    # one vectorized pyproj call for every point of the file; each ring takes its rows in file order (a table
+    # keyed by every position, and a new list of each, took ~27 times a lon/lat file's size in memory)
+    xy = proj.forward(a[:, 1], a[:, 0])
+
+    def rows_of(rows, i0):
+        if not np.array_equal(rows, raw[i0:i0 + len(rows)]):  # the file order of _positions, or a defect
+            raise RuntimeError(f"positions out of step with the projected ones at {i0}")
+        return xy[i0:i0 + len(rows)]
+
+    return _nested(rows_of, proj.name, proj, path), how
 
 
-def _nested(point, name: str, projection, path):
-    """A projector of GeoJSON's nested coordinate lists: ``project(coordinates, key)`` applies
-    ``point(position) -> [x, y]`` to every position, with its ``name`` and ``projection`` (None: no geodetic
-    projection) for the map's frame; a position that is not [x, y] numbers is refused naming its key."""
+def _nested(rows_of, name: str, projection, path):
+    """A projector of GeoJSON's nested coordinate lists: ``project(coordinates, key)`` maps each list of
+    positions (a ring, a line) to an (N, 2) array ``rows_of(its [x, y] rows, index of its first position among
+    the file's)``, called once per drawn feature in file order, with its ``name`` and ``projection`` (None: no
+    geodetic projection) for the map's frame; a position that is not [x, y] numbers is refused naming its key."""
+    import numpy as np
+
+    done = [0]  # positions projected so far
+
+    def positions(c, key):
+        for i, p in enumerate(c):
+            if not isinstance(p, list) or len(p) < 2 or not all(is_finite_number(v) for v in p[:2]):
+                raise InputError(f"a position must be [x, y] finite numbers, got {p!r:.60}", file=path,
+                                 key=f"{key}[{i}]")
+        rows = np.array([p[:2] for p in c], float).reshape(-1, 2)
+        out = rows_of(rows, done[0])
+        done[0] += len(rows)
+        return out
+
     def project(c, key):
         if not isinstance(c, list):  # a string recursed on its own characters: RecursionError
             raise InputError(f"expected a list of positions, got {c!r:.40}", file=path, key=key)
-        if c and not isinstance(c[0], list):
+        if c and not isinstance(c[0], list):  # one position where a list of them belongs
             if len(c) < 2 or not all(is_finite_number(v) for v in c[:2]):
                 raise InputError(f"a position must be [x, y] finite numbers, got {c!r:.60}", file=path, key=key)
-            return point(c)
+            return positions([c], key)[0]
+        if c and c[0] and not isinstance(c[0][0], list):
+            return positions(c, key)
         return [project(x, f"{key}[{i}]") for i, x in enumerate(c)]
     project.name = name
     project.projection = projection
