@@ -404,3 +404,29 @@ def test_lonlat_geojson_memory_and_projection(tmp_path):
     for f, r in zip(m.features, rings):  # every vertex where the projection puts it
         r = np.array(r)[:-1]
         np.testing.assert_array_equal(np.asarray(f.geometry.exterior.coords)[:-1], proj.forward(r[:, 1], r[:, 0]))
+
+
+# --- finding 7: GeoJSON lines of an area class without width_m; 14: from-map on a map whose road is only lines -
+def _fc(path, feats):
+    import json
+
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": p, "geometry": {"type": t, "coordinates": c}} for p, t, c in feats]}))
+    return path
+
+
+_WALK = ({"layer": "walkway"}, "Polygon", [[[0, 0], [300, 0], [300, 300], [0, 300], [0, 0]]])
+
+
+def test_geojson_area_class_line_needs_width(tmp_path):
+    from bevclassic.vector.geojson import read_geojson
+
+    for layer in ("road", "drivable_area", "sidewalk", "carpark_area"):
+        p = _fc(tmp_path / "l.geojson", [_WALK, ({"layer": layer}, "LineString", [[10, 50], [290, 50]])])
+        with pytest.raises(InputError, match="needs width_m") as e:
+            read_geojson(p)
+        assert e.value.key == "features[1].properties.width_m", layer
+    p = _fc(tmp_path / "w.geojson", [_WALK, ({"layer": "road", "width_m": 7}, "LineString", [[10, 50], [290, 50]])])
+    assert read_geojson(p).area("drivable_area").area == pytest.approx(280 * 7)
+    p = _fc(tmp_path / "d.geojson", [_WALK, ({"layer": "divider"}, "LineString", [[10, 50], [290, 50]])])
+    assert read_geojson(p).area("divider").area == pytest.approx(280 * 0.15)  # a line class keeps its width

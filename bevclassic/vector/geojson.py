@@ -22,7 +22,8 @@ ranges (:func:`bevclassic.geodesy.looks_like_lonlat`: all within +-180/+-90 and
 spanning at most 5 units). Degrees are projected with :mod:`bevclassic.geodesy` (UTM of
 the map centre minus a whole-km offset; frame ``geojson:<stem>:utm32N-(...)``) and the
 decision is listed in :attr:`VectorMap.notes`. Lines may carry ``width_m`` and
-``dashed`` properties.
+``dashed`` properties; a line of an area class without a line width of its own (``drivable_area``, ``walkway``,
+``carpark_area``: a road centreline) must carry ``width_m``.
 
 Positions in degrees are (longitude, latitude), as RFC 7946 says (EPSG:4326 itself orders them
 latitude first, and some files follow it). A position whose first value is outside +-180 or whose
@@ -41,7 +42,7 @@ from .._checks import is_finite_number
 from ..errors import InputError
 from ..raster import CLASSES
 from ._json import load_json
-from .model import VectorMap, make_area, make_line
+from .model import AREA_CLASSES, LINE_WIDTH_M, VectorMap, make_area, make_line
 
 __all__ = ["read_geojson", "DEFAULT_CLASS_MAP"]
 
@@ -167,6 +168,10 @@ def read_geojson(path: str | Path, *, class_property: str = "layer", default_cla
             if width is not None and (isinstance(width, (bool, list, dict)) or not _is_number(width)):
                 raise InputError(f"must be a number of metres, got {width!r:.40}", file=path,
                                  key=f"{key}.properties.width_m")
+            if width is None and cls in AREA_CLASSES and cls not in LINE_WIDTH_M:
+                # an area class has no line width of its own: a road centreline was drawn 0.15 m wide, silently
+                raise InputError(f"a {cls} {gtype} needs width_m, its width in metres (e.g. 7 for a two-lane road), "
+                                 f"or the area as a Polygon", file=path, key=f"{key}.properties.width_m")
             for j, pts in enumerate(parts):
                 features.append(make_line(pts, id=fid if gtype == "LineString" else f"{fid}[{j}]", cls=cls,
                                           width_m=width, dash_m=dash_m if dashed else None,
