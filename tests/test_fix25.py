@@ -419,3 +419,20 @@ def test_geojson_area_class_line_needs_width(tmp_path):
     assert read_geojson(p).area("drivable_area").area == pytest.approx(280 * 7)
     p = _fc(tmp_path / "d.geojson", [_WALK, ({"layer": "divider"}, "LineString", [[10, 50], [290, 50]])])
     assert read_geojson(p).area("divider").area == pytest.approx(280 * 0.15)  # a line class keeps its width
+
+
+def test_from_map_without_drivable_area_refused_before_writing(tmp_path):
+    from bevclassic.builders import build_from_map
+    from bevclassic.vector import VectorMap, make_area, make_line
+
+    walk = make_area([(0, 0), (300, 0), (300, 300), (0, 300)], id="w", cls="walkway")
+    lines = VectorMap((walk, make_line([(10, 50), (290, 50)], id="r", cls="drivable_area", width_m=None)))
+    with pytest.raises(InputError, match="only lines") as e:
+        build_from_map(lines, tmp_path / "a", samples=2)
+    assert e.value.key == "drivable_area" and not (tmp_path / "a").exists()
+    # a map of lon/lat degrees read as metres: 0.01 m x 0.005 m of road, queries that observe nothing
+    tiny = VectorMap((make_area([(24.94, 60.17), (24.95, 60.17), (24.95, 60.175), (24.94, 60.175)], id="t",
+                                cls="drivable_area"),))
+    with pytest.raises(InputError, match="less than one 0.5 m pixel") as e:
+        build_from_map(tiny, tmp_path / "b", samples=2)
+    assert e.value.key == "drivable_area" and not (tmp_path / "b").exists()

@@ -24,7 +24,7 @@ from ..vector.model import VectorMap
 from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
 
 __all__ = ["SHARED_MAX_PX", "MapStore", "BuildSummary", "RoadSampler", "sample_road_pose", "road_heading",
-           "poses_back_along", "check_inside"]
+           "poses_back_along", "check_inside", "check_drivable_area"]
 
 #: Largest map (pixels per layer) that is written once and shared by all samples.
 SHARED_MAX_PX = 36_000_000
@@ -217,6 +217,24 @@ def _longest_chord(drivable, frame, xy, *, reach_m, step_deg) -> float:
     return float(((a + b) / 2) % math.pi)
 
 
+def check_drivable_area(vmap: VectorMap, resolution: float) -> None:
+    """Refuse a map without a drivable area to put a vehicle on, naming the map file and ``drivable_area``: none
+    at all, only lines (GeoJSON road centrelines: the draw's probabilities were 0 / 0, a numpy traceback), or less
+    than one pixel of it (a lon/lat map read as metres: its queries observed nothing, written without a word)."""
+    feats = vmap.of_class("drivable_area")
+    src = vmap.source or None
+    if not feats:
+        raise InputError("the map has no drivable area to put a vehicle on", file=src, key="drivable_area")
+    total = float(sum(f.geometry.area for f in feats))
+    if total == 0:
+        raise InputError(f"the map's drivable area holds only lines ({feats[0].id}, ...): no area to put a vehicle "
+                         f"on", file=src, key="drivable_area")
+    if total < resolution ** 2:
+        raise InputError(f"the map's drivable area is {total:.3g} m2, less than one {resolution:g} m pixel: "
+                         f"coordinates in another unit (longitude/latitude degrees read as metres?)", file=src,
+                         key="drivable_area")
+
+
 class RoadSampler:
     """Poses on the drivable area of a vector map, without rasterizing the whole map.
 
@@ -236,10 +254,8 @@ class RoadSampler:
 
         self.vmap = vmap
         self.areas = [f.geometry for f in vmap.of_class("drivable_area")]
-        if not self.areas:
-            raise InputError("the map has no drivable area to put a vehicle on", file=vmap.source or None,
-                             key="drivable_area")
         a = np.array([g.area for g in self.areas])
+        check_drivable_area(vmap, resolution)
         self.p = a / a.sum()
         self.tree = shapely.STRtree(self.areas)
         self.bounds = tuple(bounds) if bounds is not None else vmap.bounds

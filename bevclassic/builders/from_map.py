@@ -27,7 +27,7 @@ from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, check_raster_size, positive_finite
 from ..synth.search_window import perturbed_window, sample_rng
 from ..vector.model import VectorMap
-from .common import BuildSummary, MapStore, RoadSampler, poses_back_along, sample_road_pose
+from .common import BuildSummary, MapStore, RoadSampler, check_drivable_area, poses_back_along, sample_road_pose
 
 __all__ = ["build_from_map", "check_cell_m", "MAX_FRAMES"]
 
@@ -87,6 +87,7 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
         n = int(round(positive_finite(size_m, what=what) / positive_finite(resolution, what="resolution")))
         check_raster_size((n, n), layers, peak, what=f"{size_m:g} m {what} at {resolution:g} m/px",
                           file=vmap.source or None)
+    check_drivable_area(vmap, resolution)  # before anything is written
     out = Path(out)
     name = name or (Path(vmap.source).stem if vmap.source else "map")
     qframe = EgoFrame.square(query_m, resolution)
