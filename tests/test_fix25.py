@@ -436,3 +436,19 @@ def test_from_map_without_drivable_area_refused_before_writing(tmp_path):
     with pytest.raises(InputError, match="less than one 0.5 m pixel") as e:
         build_from_map(tiny, tmp_path / "b", samples=2)
     assert e.value.key == "drivable_area" and not (tmp_path / "b").exists()
+
+
+# --- finding 10: a sweep without ground returns got a ground above the car ------------------------------------
+def test_sweep_without_ground_returns_is_unobserved():
+    from conftest import real_data
+
+    from bevclassic.lidar.bev import lidar_bev
+    from bevclassic.lidar.io import PointCloud
+
+    z = np.load(real_data("av2-pit-7fab2350") / "derived" / "315966265259836000.npz")
+    xyz, inten = z["xyz"], z["intensity"].astype(np.float32)
+    full = lidar_bev(PointCloud(xyz, inten))
+    assert full.raster.valid.sum() * full.raster.resolution ** 2 > 500  # the real sweep: ~1000 m2 observed
+    high = xyz[:, 2] > 2.0  # walls, trees and lamp posts only
+    bev = lidar_bev(PointCloud(xyz[high], inten[high]))
+    assert bev.raster.valid.sum() == 0 and bev.raster.layers.sum() == 0

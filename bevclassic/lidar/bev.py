@@ -253,6 +253,12 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
     return LidarBEV(raster, base.stats, base.ground, base.obstacle, base.curb, base.markings, len(cloud))
 
 
+#: a ground this far above the sensor's origin is no ground (a lidar on a car sees the road below it; in an ego
+#: frame the origin is at or above the road): a sweep without ground returns (walls, trees) got a plane through
+#: their lowest points, 2.2 m above the car, and 62 m2 of drivable area
+_GROUND_ABOVE_SENSOR_M = 1.0
+
+
 def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes) -> LidarBEV:
     import cv2
 
@@ -260,6 +266,7 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     origins = cloud.origins if cloud.origins is not None else np.array([[*cfg.default_origin_xy, 0.0]])
     sweep = cloud.sweep if cloud.sweep is not None else np.zeros(len(xyz), np.int16)
     ground = estimate_ground(xyz, config=cfg.ground, origin_xy=tuple(origins[0, :2]))
+    no_ground = float(ground.height_at(origins[:1, :2])[0]) > origins[0, 2] + _GROUND_ABOVE_SENSOR_M
     hgt = ground.height_above(xyz)
     is_ground = np.abs(hgt) < cfg.ground_tol_m
     # heights above a strongly smoothed ground: slopes gone, curb steps kept
@@ -342,5 +349,8 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     for i, c in enumerate(classes):
         if c in evidence:
             layers[i] = evidence[c]
+    if no_ground:  # nothing of the classes is observed where the ground is unknown
+        layers[:] = 0
+        valid = np.zeros_like(valid)
     raster = BEVRaster(layers, tuple(classes), frame, valid)
     return LidarBEV(raster, stats, ground, obstacle, curb, marks, len(xyz))
