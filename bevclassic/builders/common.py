@@ -24,7 +24,7 @@ from ..vector.model import VectorMap
 from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
 
 __all__ = ["SHARED_MAX_PX", "MapStore", "BuildSummary", "RoadSampler", "sample_road_pose", "road_heading",
-           "poses_back_along"]
+           "poses_back_along", "check_inside", "check_drivable_area"]
 
 #: Largest map (pixels per layer) that is written once and shared by all samples.
 SHARED_MAX_PX = 36_000_000
@@ -136,6 +136,18 @@ def _unknown_outside(q: BEVRaster, pose: Pose2D, bounds) -> BEVRaster:
     return BEVRaster(q.layers, q.classes, q.frame, q.valid & inside)
 
 
+def check_inside(pose: Pose2D, bounds, what: str, *, file, key: str, hint: str) -> None:
+    """Refuse a truth ``pose`` outside the map's ``bounds`` (x0, y0, x1, y1) before its window is drawn (where it
+    was a ValueError traceback), naming ``file`` and ``key``: ``what`` says whose pose it is, ``hint`` the likely
+    cause besides another unit."""
+    x0, y0, x1, y1 = bounds
+    off = math.hypot(max(x0 - pose.x, 0.0, pose.x - x1), max(y0 - pose.y, 0.0, pose.y - y1))
+    if off > 0:
+        raise InputError(f"{what} ({pose.x:.1f}, {pose.y:.1f}) lies {off:.3g} m outside the map's extent "
+                         f"[{x0:.1f}, {y0:.1f}, {x1:.1f}, {y1:.1f}]: poses in millimetres, or {hint}",
+                         file=file, key=key)
+
+
 # --- poses on the road ---------------------------------------------------------------------
 def road_heading(drivable: np.ndarray, frame: MapFrame, xy, *, radius_m: float = 30.0,
                  reach_m: float = 60.0, step_deg: float = 5.0) -> float:
@@ -205,6 +217,24 @@ def _longest_chord(drivable, frame, xy, *, reach_m, step_deg) -> float:
     return float(((a + b) / 2) % math.pi)
 
 
+def check_drivable_area(vmap: VectorMap, resolution: float) -> None:
+    """Refuse a map without a drivable area to put a vehicle on, naming the map file and ``drivable_area``: none
+    at all, only lines (GeoJSON road centrelines: the draw's probabilities were 0 / 0, a numpy traceback), or less
+    than one pixel of it (a lon/lat map read as metres: its queries observed nothing, written without a word)."""
+    feats = vmap.of_class("drivable_area")
+    src = vmap.source or None
+    if not feats:
+        raise InputError("the map has no drivable area to put a vehicle on", file=src, key="drivable_area")
+    total = float(sum(f.geometry.area for f in feats))
+    if total == 0:
+        raise InputError(f"the map's drivable area holds only lines ({feats[0].id}, ...): no area to put a vehicle "
+                         f"on", file=src, key="drivable_area")
+    if total < resolution ** 2:
+        raise InputError(f"the map's drivable area is {total:.3g} m2, less than one {resolution:g} m pixel: "
+                         f"coordinates in another unit (longitude/latitude degrees read as metres?)", file=src,
+                         key="drivable_area")
+
+
 class RoadSampler:
     """Poses on the drivable area of a vector map, without rasterizing the whole map.
 
@@ -224,10 +254,8 @@ class RoadSampler:
 
         self.vmap = vmap
         self.areas = [f.geometry for f in vmap.of_class("drivable_area")]
-        if not self.areas:
-            raise InputError("the map has no drivable area to put a vehicle on", file=vmap.source or None,
-                             key="drivable_area")
         a = np.array([g.area for g in self.areas])
+        check_drivable_area(vmap, resolution)
         self.p = a / a.sum()
         self.tree = shapely.STRtree(self.areas)
         self.bounds = tuple(bounds) if bounds is not None else vmap.bounds

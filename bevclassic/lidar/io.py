@@ -16,7 +16,8 @@ Formats (``sensors.lidar_format``):
 * ``feather``: an Argoverse 2 sweep (columns x, y, z, intensity, laser_number),
   read with pyarrow (optional extra ``av2``).
 
-Intensities outside 0..65535 are refused in every format.
+Field, column and array names are matched regardless of case and of CloudCompare's ``scalar_`` prefix
+(``Intensity``, ``scalar_Intensity``). Intensities outside 0..65535 are refused in every format.
 
 Bad input (missing file, empty cloud, a file whose size is not a whole number of
 records, a ``.bin`` whose values do not fit its format, e.g. nuScenes records read as KITTI,
@@ -49,6 +50,8 @@ _RECORD_FLOATS = {"nuscenes_bin": 5, "kitti_bin": 4}
 # seen only in its values): ranges of automotive lidars are < 300 m, intensities 0-1 (KITTI),
 # 0-255 (nuScenes, AV2) or 16-bit (Ouster), lasers < 128
 _MAX_COORD_M = 500.0
+#: no lidar return lies this close to the sensor: byte-swapped float32 (denormals, ~1e-38 m) and a file of zeros do
+_MIN_REACH_M = 1e-3
 _MAX_INTENSITY = 65535.0
 _MAX_RING = 127
 
@@ -305,6 +308,11 @@ def _clean(path, xyz, inten, ring, min_points, *, inten_key: str = "intensity") 
     if finite.sum() < min_points:
         raise InputError(f"only {int(finite.sum())} of {n} points are finite ({n_drop} rows with NaN/inf "
                          f"dropped); at least {min_points} are needed", file=path)
+    reach = float(np.abs(xyz[finite]).max()) if finite.any() else math.inf
+    if reach < _MIN_REACH_M:  # no return comes from the sensor itself: zeros (a file preallocated, never filled)
+        raise InputError(f"all {int(finite.sum())} points lie within {_MIN_REACH_M:g} m of the sensor (the origin; "
+                         f"e.g. {xyz[finite][0].tolist()}): a file of zeros, or another byte order / format?",
+                         file=path)
     far = np.abs(xyz[finite]).max(axis=1) > _MAX_COORD_M
     if far.size and far.mean() > 0.5:  # no sweep is mostly beyond any lidar's range: another unit or a world frame
         raise InputError(f"{int(far.sum())} of {int(finite.sum())} points lie more than {_MAX_COORD_M:g} m from the "
@@ -347,13 +355,13 @@ def _named_columns(arr: np.ndarray, path) -> tuple:
         raise InputError(f"a structured array needs fields x, y and z; {missing} missing (fields: {list(names)})",
                          file=path, key=", ".join(missing))
     a = arr.reshape(-1)
-    inten_key = next((k for k in _INTENSITY_FIELDS if k in names), "intensity")
-    inten = a[inten_key] if inten_key in names else None
-    ring = next((a[k] for k in _RING_FIELDS if k in names), None)
+    inten_key, ring_key = _field(names, _INTENSITY_FIELDS), _field(names, _RING_FIELDS)
+    inten = None if inten_key is None else a[inten_key]
+    ring = None if ring_key is None else a[ring_key]
     for k in ("x", "y", "z"):
         if a[k].dtype.kind not in "iuf" or a[k].dtype.shape:
             raise InputError(f"field {k!r} must be numbers, got dtype {a[k].dtype}", file=path, key=k)
-    return np.stack([a["x"], a["y"], a["z"]], 1), inten, ring, inten_key
+    return np.stack([a["x"], a["y"], a["z"]], 1), inten, ring, inten_key or "intensity"
 
 
 def _read_bin(path: Path, fmt: str):
@@ -459,21 +467,21 @@ def _read_npz(path: Path, fmt: str):
     # the file opened here: np.load left its own handle open when the zip was cut short (BadZipFile)
     with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
         keys = set(z.files)
-        for name in ("xyz", "intensity", "laser_number", "ring", "points"):
+        inten_key, ring_key = _field(keys, _INTENSITY_FIELDS), _field(keys, _RING_FIELDS)
+        for name in ("xyz", inten_key, ring_key, "points"):
             if name in keys:
                 _check_array(_npz_shape(z, name), path, name)
         if "xyz" in keys:
             xyz = np.asarray(z["xyz"])
             if xyz.ndim != 2 or xyz.shape[1] != 3:
                 raise InputError(f"array 'xyz' must be (N, 3), got shape {xyz.shape}", file=path, key="xyz")
-            inten = np.asarray(z["intensity"]) if "intensity" in keys else None
-            ring_key = "laser_number" if "laser_number" in keys else ("ring" if "ring" in keys else None)
+            inten = np.asarray(z[inten_key]) if inten_key else None
             ring = np.asarray(z[ring_key]) if ring_key else None
-            for name, a in (("intensity", inten), (ring_key, ring)):
+            for name, a in ((inten_key, inten), (ring_key, ring)):
                 if a is not None and a.reshape(-1).shape[0] != len(xyz):
                     raise InputError(f"array '{name}' has {a.size} values for {len(xyz)} points",
                                      file=path, key=name)
-            return xyz, inten, ring, "intensity"
+            return xyz, inten, ring, inten_key or "intensity"
         if "points" in keys:
             return _columns(np.asarray(z["points"]), path)
         raise InputError(f"expected arrays 'xyz' (+ intensity, laser_number) or 'points', found "
@@ -484,7 +492,13 @@ def _read_open3d(path: Path, fmt: str):
     # open3d reads whatever a header promises (a .pcd saying 2000 points with 500 in it
     # comes back as 2000, the rest at the origin), so the header is checked against the
     # data first; the tensor reader keeps every field (the legacy one drops intensity)
-    n = _pcd_points(path) if fmt == "pcd" else _ply_points(path)
+    if fmt == "pcd":
+        n = _pcd_points(path)
+    else:
+        n, layout = _ply_points(path)
+        skipped = _ply_skipped(layout)
+        if skipped:  # open3d drops these properties (a warning it prints, silenced below): read them here
+            return _ply_numpy(path, layout, skipped)
     o3d = require("open3d")
     # open3d prints its warnings to stdout ("[Open3D WARNING] Read PCD failed: unable to parse header."), and
     # the library never prints: what they say is raised below
@@ -496,15 +510,32 @@ def _read_open3d(path: Path, fmt: str):
         why = " (open3d could not parse its header: keywords in capitals, as FIELDS, POINTS, DATA?)" \
             if not len(xyz) and fmt == "pcd" else ""
         raise InputError(f"open3d read {len(xyz)} points where the header declares {n}{why}", file=path)
-    inten_key = next((k for k in _INTENSITY_FIELDS if k in fields), "intensity")
-    ring = next((fields[k] for k in _RING_FIELDS if k in fields), None)
+    inten_key, ring_key = _field(fields, _INTENSITY_FIELDS), _field(fields, _RING_FIELDS)
     # an rgb/colors field is colour, not return intensity: it is not used
-    return xyz, fields.get(inten_key), ring, inten_key
+    return xyz, fields.get(inten_key), fields.get(ring_key), inten_key or "intensity"
 
 
-#: field names read as intensity / laser index from .pcd and .ply, first match wins
+#: field names read as intensity / laser index (every format that names its fields), first match wins
 _INTENSITY_FIELDS = ("intensity", "reflectance", "i")
 _RING_FIELDS = ("ring", "laser_number")
+
+
+def _field(names, wanted: tuple[str, ...]) -> str | None:
+    """The first of ``names`` (a file's fields, columns or arrays) that is one of ``wanted``, matched regardless
+    of case and of CloudCompare's ``scalar_`` prefix: PDAL and LAS exports write ``Intensity``, CloudCompare
+    ``scalar_Intensity``, and such a field was dropped as no intensity, silently (the BEV then has no paint)."""
+    def plain(name: str) -> str:
+        low = name.lower()
+        return low[len("scalar_"):] if low.startswith("scalar_") else low
+
+    names = list(names)
+    for w in wanted:
+        if w in names:  # an exact name first
+            return w
+        match = next((k for k in names if plain(k) == w), None)
+        if match is not None:
+            return match
+    return None
 _PCD_SIZES = {"F": (4, 8), "U": (1, 2, 4, 8), "I": (1, 2, 4, 8)}
 _HEADER_MAX_BYTES = 1 << 16
 #: the longest ascii data row read (a row of a few dozen numbers is a few hundred bytes)
@@ -584,7 +615,11 @@ def _pcd_points(path: Path) -> int:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"no {missing} in FIELDS {names}", file=path, line=line, key="FIELDS")
-    twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # "_": PCL's padding
+    if names.count("_") > 1:  # open3d then writes past its buffers: a segfault or a heap corruption, no message
+        raise InputError(f"FIELDS {names} names PCL's padding '_' {names.count('_')} times, which open3d cannot "
+                         f"read (the process dies): write the file without padding fields, or with one",
+                         file=path, line=line, key="FIELDS")
+    twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # one "_": PCL's padding, read fine
     if twice:  # open3d keeps the last of them: "x y z z" read the intensity column as z
         raise InputError(f"field(s) {twice} named twice in FIELDS {names}", file=path, line=line, key="FIELDS")
     _check_viewpoint(path, *field("VIEWPOINT", _IDENTITY_VIEWPOINT))
@@ -659,8 +694,52 @@ _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort"
               "double": 8, "float64": 8}
 
 
-def _ply_points(path: Path) -> int:
-    """Vertices of a .ply file after checking its header against its data."""
+#: PLY property types open3d's tensor reader skips ("unsupported datatype"): a ``ushort intensity``, the PLY
+#: specification's name that PCL, CloudCompare and Blender write, was read as no intensity, silently
+_O3D_PLY_SKIPS = frozenset({"char", "int8", "short", "int16", "ushort", "uint", "uint32"})
+_PLY_NUMPY = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2", "ushort": "u2", "int16": "i2",
+              "uint16": "u2", "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4", "float": "f4",
+              "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _ply_skipped(layout: dict) -> list[tuple]:
+    """The vertex properties bevclassic uses (x, y, z, an intensity, a ring) whose type open3d skips."""
+    props = [p for p in layout["props"] if p]
+    names = [p[0] for p in props]
+    used = {"x", "y", "z", _field(names, _INTENSITY_FIELDS), _field(names, _RING_FIELDS)}
+    return [p for p in props if p[0] in used and p[2] in _O3D_PLY_SKIPS]
+
+
+def _ply_numpy(path: Path, layout: dict, skipped: list[tuple]):
+    """x, y, z, intensity and ring of a .ply read with numpy (the header gives every offset), for the properties
+    open3d skips; a list property before or in the vertices (sizes vary) is refused naming the line and type."""
+    if layout["lists"]:
+        name, line, typ = skipped[0][0], skipped[0][3], skipped[0][2]
+        raise InputError(f"vertex property {name!r} is of type {typ}, which open3d cannot read, and list properties "
+                         f"up to the vertices leave its place unknown: write it as "
+                         f"uint16 or float", file=path, line=line, key=name)
+    props = layout["props"]
+    order = ">" if layout["kind"] == "binary_big_endian" else "<"
+    dt = np.dtype([(p[0], order + _PLY_NUMPY[p[2]]) for p in props])
+    n = layout["n"]
+    if layout["kind"] == "ascii":
+        rows = np.loadtxt(path, dtype=np.float64, skiprows=layout["header_lines"] + layout["rows_before"],
+                          max_rows=n, ndmin=2)
+        if rows.shape != (n, len(props)):
+            raise InputError(f"the vertex rows hold {rows.shape[1]} values where the header declares "
+                             f"{len(props)} properties", file=path, line=layout["line"], key="element vertex")
+        cols = {p[0]: rows[:, i] for i, p in enumerate(props)}
+    else:
+        rec = np.fromfile(path, dtype=dt, count=n, offset=layout["offset"] + layout["bytes_before"])
+        cols = {k: rec[k] for k in dt.names}
+    inten_key, ring_key = _field(cols, _INTENSITY_FIELDS), _field(cols, _RING_FIELDS)
+    xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1)
+    return xyz, cols.get(inten_key), cols.get(ring_key), inten_key or "intensity"
+
+
+def _ply_points(path: Path) -> tuple[int, dict]:
+    """Vertices of a .ply file after checking its header against its data, and the vertex layout (properties
+    as (name, size, type, line), the data's offset, what comes before the vertices)."""
     lines, offset = _header_lines(path, b"end_header")
     if not lines or lines[0][1] != "ply":
         raise InputError("not a PLY file (no 'ply' first line)", file=path, line=1)
@@ -676,7 +755,7 @@ def _ply_points(path: Path) -> int:
                 elements.append([words[1], int(words[2]), number, []])
             elif words[0] == "property" and elements:
                 props = elements[-1][3]
-                props.append(None if words[1] == "list" else (words[-1], _PLY_SIZES[words[1]]))
+                props.append(None if words[1] == "list" else (words[-1], _PLY_SIZES[words[1]], words[1], number))
         except (IndexError, ValueError, KeyError):
             raise InputError(f"cannot parse header line {text!r}", file=path, line=number) from None
     if kind not in ("ascii", "binary_little_endian", "binary_big_endian"):
@@ -695,8 +774,12 @@ def _ply_points(path: Path) -> int:
     if twice:
         raise InputError(f"vertex property(ies) {twice} named twice", file=path, line=line, key="element vertex")
     before = elements[:v + 1]
-    if any(p is None for e in before for p in e[3]):
-        return n  # a list property before the vertices: sizes vary, nothing to check against
+    lists = any(p is None for e in before for p in e[3])
+    layout = {"n": n, "kind": kind, "props": props, "line": line, "lists": lists, "offset": offset,
+              "header_lines": len(lines), "rows_before": sum(e[1] for e in before[:-1]),
+              "bytes_before": 0 if lists else sum(e[1] * sum(p[1] for p in e[3]) for e in before[:-1])}
+    if lists:
+        return n, layout  # a list property before the vertices: sizes vary, nothing to check against
     size = path.stat().st_size - offset
     if kind == "ascii":
         rows = 0
@@ -713,7 +796,7 @@ def _ply_points(path: Path) -> int:
     if short:
         raise InputError(f"the header declares {n} vertices, {got}: truncated or corrupt file",
                          file=path, line=line, key="element vertex")
-    return n
+    return n, layout
 
 
 def _read_feather(path: Path, fmt: str):
@@ -742,6 +825,7 @@ def _read_feather(path: Path, fmt: str):
     if missing:
         raise InputError(f"missing columns {missing} (found {sorted(cols)})", file=path)
     xyz = np.stack([table[c].to_numpy().astype(np.float64) for c in ("x", "y", "z")], 1)
-    inten = table["intensity"].to_numpy().astype(np.float64) if "intensity" in cols else None
-    ring = table["laser_number"].to_numpy() if "laser_number" in cols else None
-    return xyz, inten, ring, "intensity"
+    inten_key, ring_key = _field(table.column_names, _INTENSITY_FIELDS), _field(table.column_names, _RING_FIELDS)
+    inten = table[inten_key].to_numpy().astype(np.float64) if inten_key else None
+    ring = table[ring_key].to_numpy() if ring_key else None
+    return xyz, inten, ring, inten_key or "intensity"

@@ -10,21 +10,28 @@ projection is kept in :attr:`VectorMap.projection` (map sidecars record it).
 
 Tagging -> classes (Lanelet2 tagging specification)
 ---------------------------------------------------
-* lanelet ``subtype=road|highway`` -> ``drivable_area`` polygon (left bound + reversed
+* lanelet ``subtype=road|highway|play_street``, and a lanelet without ``subtype`` (the specification's
+  default, a lane for vehicles) -> ``drivable_area`` polygon (left bound + reversed
   right bound; the right bound is re-oriented to run like the left one, as Lanelet2
   does); its centerline goes to :attr:`VectorMap.lanes` (both directions unless
   ``one_way=yes``);
+* lanelet ``subtype=bus_lane|emergency_lane`` -> ``drivable_area`` (lanes of the carriageway), no centerline
+  in :attr:`VectorMap.lanes` (not a lane a car is driven along);
 * lanelet ``subtype=crosswalk``, and any lanelet bounded by ``zebra_marking`` lines
   -> ``ped_crossing`` polygon; ``zebra_marking`` linestrings -> ``ped_crossing`` lines;
-* lanelet ``subtype=walkway`` and multipolygon ``subtype=walkway`` -> ``walkway``;
+* lanelet ``subtype=walkway|shared_walkway`` and multipolygon ``subtype=walkway`` -> ``walkway``;
 * multipolygon ``subtype=parking`` -> ``carpark_area`` (outer/inner ways are joined into
   rings);
 * linestring ``type=stop_line`` -> ``stop_line`` line (0.5 m, the German Haltlinie);
 * linestring ``type=line_thin`` (0.12 m) / ``line_thick`` (0.25 m) -> ``divider``,
   dashed when ``subtype=dashed`` (3 m on, 6 m off, the German urban pattern).
 
-Everything else (curbstones, road borders, virtual lines, buildings, vegetation,
-traffic islands, regulatory elements) is skipped and counted in ``notes``.
+Every other relation (bicycle lanes, buildings, vegetation, traffic islands, regulatory elements) is skipped
+and counted in ``notes``, by type and subtype. Other linestrings (curbstones, road borders, virtual lines)
+bound lanelets and are not drawn by themselves; they are not counted.
+
+A node, way or relation id given twice is an error naming both lines (Lanelet2's loader refuses such a map
+too): the last of them was taken, a node given twice moved a road by kilometres, silently.
 """
 from __future__ import annotations
 
@@ -46,6 +53,10 @@ if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the pa
 __all__ = ["read_lanelet2"]
 
 _DIVIDER_WIDTH = {"line_thin": 0.12, "line_thick": 0.25}
+#: lanelet subtypes of the carriageway (Lanelet2's LaneletAndAreaTagging.md), None the default "lane": those a
+#: vehicle is driven along give a centerline to :attr:`VectorMap.lanes`, bus and emergency lanes only area
+_VEHICLE_LANES = (None, "road", "highway", "play_street")
+_RESERVED_LANES = ("bus_lane", "emergency_lane")
 _DASH = (3.0, 6.0)
 
 
@@ -123,13 +134,15 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
             ring = np.r_[left, right[::-1]]
             bound_types = {ways[roles[s]][0].get("type") for s in ("left", "right")}
             classes = []
-            if sub in ("road", "highway"):
+            if sub in _VEHICLE_LANES:
                 classes.append("drivable_area")
                 c = centerline(left, right)
                 lanes.append(c)
                 if tags.get("one_way", "yes") != "yes":
                     lanes.append(LineString(np.asarray(c.coords)[::-1]))
-            elif sub == "walkway":
+            elif sub in _RESERVED_LANES:
+                classes.append("drivable_area")
+            elif sub in ("walkway", "shared_walkway"):
                 classes.append("walkway")
             elif sub != "crosswalk":
                 skip(f"lanelet subtype={sub}")
@@ -195,6 +208,7 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
     relations: _Relations = []
     deleted = 0
     root = None
+    seen: dict[str, set] = {"node": set(), "way": set(), "relation": set()}
     try:
         for event, el in ET.iterparse(path, events=("start", "end")):
             if event == "start":
@@ -204,6 +218,8 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                 continue
             if _deleted(el):
                 deleted += 1
+            elif el.get("id") in seen[el.tag]:
+                raise _given_twice(path, el.tag, el.get("id"))
             elif el.tag == "node":
                 nid = el.get("id")
                 for field in ("id", "lat", "lon"):
@@ -224,12 +240,21 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
             else:
                 relations.append((el.get("id"), {t.get("k"): t.get("v") for t in el.findall("tag")},
                                   [(m.get("role"), m.get("ref"), m.get("type")) for m in el.findall("member")]))
+            if not _deleted(el):
+                seen[el.tag].add(el.get("id"))
             el.clear()
             if root is not None:
                 root.clear()  # the finished elements the root still lists
     except ET.ParseError as e:
         raise InputError(f"malformed OSM XML ({e})", file=path, line=e.position[0]) from None
     return (ids, lats, lons), ways, relations, deleted
+
+
+def _given_twice(path: Path, element: str, eid: str) -> InputError:
+    lines = _lines_of(path, element, eid)
+    return InputError(f"{element} {eid} is given twice (lines {' and '.join(map(str, lines[:2]))}): an id names "
+                      f"one element of a Lanelet2 map, which of the two was meant cannot be told", file=path,
+                      line=lines[1] if len(lines) > 1 else None, key=f"{element} {eid}")
 
 
 def _mapped_nodes(relations: _Relations, ways: _Ways) -> set[str]:
@@ -255,14 +280,23 @@ def _is_float(v: str) -> bool:
 def _line_of(path: Path, element: str, eid: str | None) -> int | None:
     """The 1-based line of ``<element ... id='eid'`` in the file, for an error's location (ElementTree
     keeps no line numbers; read line by line on the error path only)."""
+    lines = _lines_of(path, element, eid, first=True)
+    return lines[0] if lines else None
+
+
+def _lines_of(path: Path, element: str, eid: str | None, *, first: bool = False) -> list[int]:
+    """The 1-based lines of every ``<element ... id='eid'`` in the file (only the first: ``first``)."""
     if eid is None:
-        return None
+        return []
     pat = re.compile(rf"<{element}\s[^>]*?\bid\s*=\s*[\"']{re.escape(eid)}[\"']")
+    out = []
     with open(path, encoding="utf-8", errors="replace") as f:
         for i, text in enumerate(f, 1):
             if pat.search(text):
-                return i
-    return None
+                out.append(i)
+                if first:
+                    break
+    return out
 
 
 def _deleted(element) -> bool:
