@@ -325,6 +325,17 @@ def karlsruhe():
     return str(real_data("lanelet2-karlsruhe") / "mapping_example.osm")
 
 
+def test_dataset_usage_errors_exit_2(tmp_path, karlsruhe, capsys):
+    from conftest import real_data
+
+    av2 = str(real_data("av2-pit-7fab2350"))
+    for extra in (["--res", "nan"], ["--max-raster-mb", "-5"]):
+        assert _exit_code(["dataset", "from-map", karlsruhe, "--samples", "2", "--out", str(tmp_path / "a")]
+                          + extra) == 2, extra
+    assert _exit_code(["dataset", "av2", av2, "--out", str(tmp_path / "b"), "--res", "-1"]) == 2
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
 def test_from_map_frames_bounded(tmp_path, karlsruhe, capsys):
     from bevclassic.builders import build_from_map
     from bevclassic.builders.from_map import MAX_FRAMES

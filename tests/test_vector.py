@@ -378,12 +378,14 @@ def test_dataset_from_map_checks_res_and_raster_size(tmp_path, capsys):
     from bevclassic.cli import main as cli_main
 
     src = _square_geojson(tmp_path)
-    for res, message in (("0", "'--res'.*positive"), ("nan", "'--res'.*positive"),
-                         ("0.0001", "above the 2048 MiB raster limit")):
+    # a --res that is no resolution is a usage error (2), as map render's; one the map is too big for at it is the
+    # map's size against the raster limit (1)
+    for res, message, code in (("0", "'--res'.*positive", 2), ("nan", "'--res'.*positive", 2),
+                               ("0.0001", "above the 2048 MiB raster limit", 1)):
         rc = cli_main(["dataset", "from-map", str(src), "--samples", "1", "--res", res,
                        "--out", str(tmp_path / f"ds{res}")])
         err = capsys.readouterr().err
-        assert rc == 1 and re.search(message, err), err
+        assert rc == code and re.search(message, err), err
         assert not (tmp_path / f"ds{res}").exists()                 # nothing half-written to trust
 
 

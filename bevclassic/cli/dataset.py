@@ -116,8 +116,13 @@ def run(args) -> int:
     from ..raster import set_max_raster_mb
     from ..vector.rasterize import check_resolution
 
-    set_max_raster_mb(args.max_raster_mb)
-    check_resolution(args.res)
+    from ..errors import InputError
+
+    try:  # arguments first, as the usage errors they are (2: the command line needs changing, not the data)
+        set_max_raster_mb(args.max_raster_mb)
+        check_resolution(args.res)
+    except InputError as e:
+        return failed(args, str(e), 2)
     from ..geometry import QUERY_M, EgoFrame
 
     try:  # the builders' queries (QUERY_M): checked before reading the map, not a traceback after it
@@ -128,7 +133,6 @@ def run(args) -> int:
     from ..dataset import DatasetWriter
 
     from .._io import check_out_dir
-    from ..errors import InputError
 
     try:  # the target folder before any source is read (a city map takes a while)
         check_out_dir(args.out)
