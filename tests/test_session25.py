@@ -113,3 +113,23 @@ def test_driving_side_is_a_usage_error_on_a_map_whose_lanes_carry_their_directio
     src.write_text('{"type": "FeatureCollection", "features": []}')
     assert main(["map", "info", str(src), "--driving-side", "left"]) == 2
     assert "--driving-side applies to OpenStreetMap maps" in capsys.readouterr().err
+
+
+def test_dataset_from_map_takes_the_driving_side_of_an_osm_map(tmp_path):
+    """from-map's lanes (where it puts the vehicles) and stop lines follow --driving-side; its lanes of a two-way
+    street keep to that side of the centreline."""
+    import json
+
+    from bevclassic.cli import main
+
+    src = _london(tmp_path)
+    ys = {}
+    for side in ("right", "left"):
+        out = tmp_path / side
+        assert main(["dataset", "from-map", str(src), "--samples", "4", "--out", str(out), "--seed", "3"]
+                    + ["--driving-side", side]) == 0
+        poses = [json.loads(line)["pose"] for line in (out / "samples.jsonl").read_text().splitlines()]
+        # eastbound vehicles (yaw near 0) drive south of the centreline on the right, north on the left
+        ys[side] = [p["y"] for p in poses if abs(p["yaw"]) < 1.0]
+    assert ys["right"] and ys["left"], ys
+    assert max(ys["right"]) < min(ys["left"]), ys

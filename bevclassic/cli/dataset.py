@@ -11,9 +11,7 @@ import sys
 import time
 
 from . import failed, non_negative_int, path, positive_int, whole_number
-
-#: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
-MAP_FORMATS = ("nuscenes", "geojson", "av2", "lanelet2", "osm")
+from .map import MAP_FORMATS, add_driving_side, reader_options
 
 
 def add_arguments(p):
@@ -40,6 +38,7 @@ def add_arguments(p):
     f.add_argument("map", type=path, help="vector map file")
     f.add_argument("--format", choices=MAP_FORMATS, default=None,
                    help="map format (default: guessed from the file)")
+    add_driving_side(f)
     f.add_argument("--samples", type=positive_int, required=True, help="number of samples")
     f.add_argument("--level", choices=("clean", "noisy", "hard"), default="clean",
                    help="query corruption level (default clean)")
@@ -174,7 +173,11 @@ def run(args) -> int:
             too_long = _name_too_long(args)
             if too_long:
                 return failed(args, too_long, 2)
-            vmap = read_vector_map(args.map, args.format)
+            try:
+                options = reader_options(args)
+            except InputError as e:
+                return failed(args, str(e), 2)
+            vmap = read_vector_map(args.map, args.format, **options)
             if vmap.repairs:
                 print(f"{len(vmap.repairs)} geometry repair(s) in {args.map} (see from_map.json)", file=sys.stderr)
             bar.total = args.samples
