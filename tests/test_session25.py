@@ -133,3 +133,28 @@ def test_dataset_from_map_takes_the_driving_side_of_an_osm_map(tmp_path):
         ys[side] = [p["y"] for p in poses if abs(p["yaw"]) < 1.0]
     assert ys["right"] and ys["left"], ys
     assert max(ys["right"]) < min(ys["left"]), ys
+
+
+def test_validate_asks_about_a_camera_under_the_road_and_a_k_kept_for_a_resized_image():
+    """The real nuScenes rig passes; its T_ego_cam given the other way round (ego -> camera) puts CAM_FRONT 1.69 m
+    under the road, and its K kept for images resized to 1280 x 720 puts cx at 64 % of the width: each is asked
+    about (fusion localized those 86 m and 152 m off, validate said nothing)."""
+    import json
+
+    import numpy as np
+    from conftest import real_data
+
+    from bevclassic.camera.rig import Camera, mounting_problem, principal_point_problem
+
+    calib = json.loads((real_data("nuscenes-onenorth-0061", "sample") / "calib_pose.json").read_text())
+    for name, c in calib["cameras"].items():
+        cam = Camera(name, np.array(c["cam2img"]), np.array(c["cam2ego"]), (c["width"], c["height"]))
+        assert mounting_problem(cam.T_ego_cam) is None and principal_point_problem(cam) is None, name
+    c = calib["cameras"]["CAM_FRONT"]
+    inverted = np.linalg.inv(np.array(c["cam2ego"]))
+    msg = mounting_problem(inverted)
+    assert msg is not None and f"{-inverted[2, 3]:.2f} m below the ground" in msg, msg
+    assert 1.6 < -inverted[2, 3] < 1.8
+    small = Camera("CAM_FRONT", np.array(c["cam2img"]), np.array(c["cam2ego"]), (1280, 720))
+    msg = principal_point_problem(small)
+    assert msg is not None and "64 % of its width" in msg, msg

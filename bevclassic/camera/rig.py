@@ -21,7 +21,8 @@ from .._checks import is_finite_number
 from .._io import SMALL_JSON_BYTES, load_json
 from ..errors import InputError
 
-__all__ = ["Camera", "read_image", "cameras_from_sensors", "nuscenes_rig", "NUSCENES_CAMERAS", "mounting_problem"]
+__all__ = ["Camera", "read_image", "cameras_from_sensors", "nuscenes_rig", "NUSCENES_CAMERAS", "mounting_problem",
+           "principal_point_problem", "PRINCIPAL_POINT_WARN"]
 
 #: nuScenes surround cameras, in a clockwise order starting at the front.
 NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT",
@@ -291,7 +292,31 @@ def mounting_problem(T_ego_cam: np.ndarray) -> str | None:
         return (f"the optical axis (camera +z) points {math.degrees(math.asin(min(axis_z, 1.0))):.0f} deg above the "
                 f"horizon: it sees no ground. A frame of another convention (CARLA / ROS: x forward, z up)? "
                 f"T_ego_cam maps OpenCV camera axes (x right, y down, z forward) into the ego frame")
+    height = float(T[2, 3])
+    if height <= 0.0:
+        # the inverse (ego -> camera) of a real mounting keeps a plausible rotation but puts the camera under the
+        # road (nuScenes' CAM_FRONT: 1.69 m below), and the IPM then reads the image as seen from there
+        return (f"the camera sits {-height:.2f} m below the ground (the ego frame's z = 0 is the ground): a "
+                f"T_ego_cam given the other way round (ego -> camera)? It maps camera points into the ego frame")
     return None
+
+
+#: how far (a share of the width) a principal point may sit from the image's middle before validate asks about it:
+#: real cameras' lie within 2 % (nuScenes 0.51, KITTI 0.49); a K kept for an image resized moves it with the scale
+PRINCIPAL_POINT_WARN = 0.10
+
+
+def principal_point_problem(camera: "Camera") -> str | None:
+    """A principal point far (more than :data:`PRINCIPAL_POINT_WARN` of the width) from the middle of its image,
+    or None: a K of another image size that :class:`Camera` still takes (it refuses one outside the middle half)."""
+    w, h = camera.size
+    cx = float(camera.K[0, 2])
+    off = cx - 0.5 * w
+    if abs(off) <= PRINCIPAL_POINT_WARN * w:
+        return None
+    return (f"K's principal point cx {cx:g} is {abs(off):.0f} px {'right' if off > 0 else 'left'} of the {w} x {h} "
+            f"image's middle ({100 * cx / w:.0f} % of its width; real cameras' lie near 50 %): a K of another image "
+            f"size (an image resized, its K kept)?")
 
 
 def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,

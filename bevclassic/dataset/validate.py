@@ -107,15 +107,16 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                         raise DatasetError(f"sensor file not found: {ds.root / rel}", file=samples_path,
                                            line=s.line, key=key)
                 if s.sensors.get("cameras"):  # from the image headers: K against the size, an EXIF turn
-                    from ..camera.rig import cameras_from_sensors, mounting_problem
+                    from ..camera.rig import cameras_from_sensors, mounting_problem, principal_point_problem
 
                     cams = cameras_from_sensors(s.sensors, ds.root, file_for_errors=samples_path, line=s.line,
                                                 load_images=False)
                     for j, (cam, _) in enumerate(cams):
-                        odd = mounting_problem(cam.T_ego_cam)
-                        if odd:
-                            warnings.append(str(DatasetError(f"camera {cam.name}: {odd}", file=samples_path,
-                                                             line=s.line, key=f"sensors.cameras[{j}].T_ego_cam")))
+                        for odd, field in ((mounting_problem(cam.T_ego_cam), "T_ego_cam"),
+                                           (principal_point_problem(cam), "K")):
+                            if odd:
+                                warnings.append(str(DatasetError(f"camera {cam.name}: {odd}", file=samples_path,
+                                                                 line=s.line, key=f"sensors.cameras[{j}].{field}")))
         except (DatasetError, InputError) as e:
             errors.append(str(e))
     for m, (e, n) in bad_maps.items():
