@@ -45,7 +45,8 @@ def test_osm_ways_in_tunnels_are_left_off_the_surface_map_and_counted(tmp_path):
     assert on_road == [True, False, True, True]
     assert walk.is_empty
     notes = " | ".join(vm.notes)
-    assert "highway=service ways below the surface" in notes and "highway=footway ways below the surface" in notes, notes
+    assert "highway=service ways below the surface" in notes, notes
+    assert "highway=footway ways below the surface" in notes, notes
 
 
 def test_an_osm_xml_with_ways_before_their_nodes_is_refused_naming_the_first_late_node(tmp_path):
@@ -75,7 +76,8 @@ def _london(tmp_path):
     body = ("<?xml version='1.0'?>\n<osm version='0.6'>\n"
             "  <node id='1' lat='51.5000' lon='-0.1300' version='1'/>\n"
             "  <node id='2' lat='51.5000' lon='-0.1291' version='1'>\n    <tag k='highway' v='stop'/>\n"
-            "    <tag k='direction' v='forward'/>\n  </node>\n  <node id='3' lat='51.5000' lon='-0.1280' version='1'/>\n"
+            "    <tag k='direction' v='forward'/>\n  </node>\n"
+            "  <node id='3' lat='51.5000' lon='-0.1280' version='1'/>\n"
             "  <way id='10' version='1'>\n    <nd ref='1'/>\n    <nd ref='2'/>\n    <nd ref='3'/>\n"
             "    <tag k='highway' v='residential'/>\n  </way>\n</osm>\n")
     p = tmp_path / "london.osm"
