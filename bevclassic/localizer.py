@@ -554,7 +554,8 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
     Returns the aligned candidates in rank order and the index of the winner
     (None when no alignment is ok).
     """
-    k = config.top_k if retrieval.margin < config.top_k_margin else 1
+    # 1 = always: a margin is clipped to [0, 1] and reads exactly 1 when nothing outside the best block scores
+    k = config.top_k if config.top_k_margin >= 1.0 or retrieval.margin < config.top_k_margin else 1
     aligned: list[AlignedCandidate] = []
     for rank, cand in enumerate(retrieval.candidates):
         if len(aligned) >= k:

@@ -160,3 +160,27 @@ def test_validate_asks_about_a_camera_under_the_road_and_a_k_kept_for_a_resized_
     small = Camera("CAM_FRONT", np.array(c["cam2img"]), np.array(c["cam2ego"]), (1280, 720))
     msg = principal_point_problem(small)
     assert msg is not None and "64 % of its width" in msg, msg
+
+
+def test_top_k_margin_1_aligns_every_candidate_even_at_a_margin_of_1():
+    """"1 = always": a coarse margin is clipped to [0, 1] and is exactly 1 when nothing outside the best cell's
+    block scores above 0; such a query aligned one candidate of top_k 3 (mut25)."""
+    from types import SimpleNamespace as NS
+
+    from bevclassic import localizer as L
+    from bevclassic.geometry import Pose2D
+    from bevclassic.stages import Alignment, Candidate
+
+    asked = []
+
+    class Aligner:
+        def align(self, q, w, g, c):
+            asked.append(c.cell)
+            return Alignment(Pose2D(0.0, 0.0, 0.0), True, confidence=0.5)
+
+    for margin_cfg, margin, want in ((1.0, 0.99, 3), (1.0, 1.0, 3), (0.5, 1.0, 1), (0.5, 0.2, 3)):
+        asked.clear()
+        cfg = L.LocalizerConfig.from_mapping({"top_k": 3, "distinct_radius": 0, "top_k_margin": margin_cfg})
+        cands = [Candidate((0, 0), 0.9), Candidate((4, 4), 0.0), Candidate((8, 8), -0.1)]
+        L.align_candidates(Aligner(), None, None, None, NS(margin=margin, candidates=cands), cfg)
+        assert len(asked) == want, (margin_cfg, margin, asked)
