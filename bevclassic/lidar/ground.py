@@ -176,7 +176,10 @@ def fit_plane_ransac(xyz: np.ndarray, *, distance: float, iterations: int, rng: 
 
 
 def cell_percentile(cell: np.ndarray, values: np.ndarray, n_cells: int, q: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-cell ``q``-th percentile (nearest rank) of ``values`` grouped by flat ``cell`` index.
+    """Per-cell ``q``-th percentile of ``values`` grouped by flat ``cell`` index: the value of 0-based rank
+    ``floor(q / 100 * count)`` (at most ``count - 1``), one rank above the nearest rank (``ceil(q / 100 * count) - 1``,
+    numpy's ``inverted_cdf``) where ``q * count / 100`` is whole (the median of 1, 2, 3, 4 is 3). Every lidar
+    threshold (the ground's 15th, curbs' 10th / 50th / 90th, markings' and materials' medians) is set on it.
 
     Returns
     -------
