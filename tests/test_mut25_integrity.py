@@ -357,3 +357,117 @@ def test_the_area_correction_by_hand():
     assert IT.AreaCorrection(0.5, -1.0)(1.0, 0.0) == 1.0  # a window is left as it is
     with pytest.raises(ConfigError, match="finite"):
         IT.AreaCorrection.from_dict({"slope": "nan", "shift": 0.0})
+
+
+# --- far rivals and the latest frame, with the surfaces stubbed -------------------------------------------
+def _stub_peaks(monkeypatch, peaks, latest_prep="L"):
+    """``_peak_near`` answering from ``peaks``: {(prep, x, y): (score, pose)}; ``_prepared`` of the latest
+    frame gives ``latest_prep``."""
+    monkeypatch.setattr(IF, "_peak_near", lambda prep, window, x, y, yaws, r: peaks[(prep, x, y)])
+    monkeypatch.setattr(IF, "_prepared", lambda query, window, resolution=1.0: latest_prep)
+
+
+def test_far_rivals_give_the_coarse_and_the_latest_frame_s_gaps(monkeypatch):
+    answer = Pose2D(0.0, 0.0, 0.0)
+    far, near = Pose2D(100.0, 0.0, 0.0), Pose2D(-100.0, 0.0, 0.0)
+    monkeypatch.setattr(IF, "_coarse_rival_poses", lambda result, pose: [far, near])
+    _stub_peaks(monkeypatch, {
+        ("Q", 100.0, 0.0): (0.7, Pose2D(101.0, 0.0, 0.0)),  # a look-alike 0.1 below the answer's 0.8
+        ("Q", -100.0, 0.0): (0.95, Pose2D(0.5, 0.0, 0.0)),  # climbed back to the answer: not a rival
+        ("L", 0.0, 0.0): (0.6, answer),                     # the latest frame alone at the answer
+        ("L", 101.0, 0.0): (0.65, far)})                    # and at the look-alike
+    out, rivals = IF._rival_features(NS(latest="latest query"), None, answer, "Q", 0.8)
+    assert out["coarse_gap"] == pytest.approx(0.1)
+    assert out["latest_drop"] == pytest.approx(0.2)
+    assert out["latest_gap"] == pytest.approx(-0.05)
+    assert [(p.x, s, src) for p, s, src in rivals] == [(101.0, 0.7, "coarse")]
+
+
+def test_with_one_frame_the_latest_gap_is_the_coarse_gap(monkeypatch):
+    far = Pose2D(100.0, 0.0, 0.0)
+    monkeypatch.setattr(IF, "_coarse_rival_poses", lambda result, pose: [far])
+    _stub_peaks(monkeypatch, {("Q", 100.0, 0.0): (0.9, far)})
+    out, _ = IF._rival_features(NS(latest=None), None, Pose2D(0.0, 0.0, 0.0), "Q", 0.8)
+    assert out == {"coarse_gap": pytest.approx(-0.1), "latest_gap": pytest.approx(-0.1)}
+
+
+def _stub_evidence(monkeypatch, *, local=None, local_rivals=(), far=None, far_rivals=(), fine=None, rivals=()):
+    """``evidence`` on stubbed parts: every feature 0 but the ones given."""
+    base = {k: 0.0 for k in IF.FEATURES}
+    monkeypatch.setattr(IF, "_query_features", lambda q, n: {})
+    monkeypatch.setattr(IF, "_coarse_features", lambda r, p: {})
+    monkeypatch.setattr(IF, "MISSING", base)
+    monkeypatch.setattr(IF, "_fine_features", lambda r, p: (dict(fine or {}), list(rivals)))
+    monkeypatch.setattr(IF, "_prepared", lambda q, w, resolution=1.0: "prep")
+    monkeypatch.setattr(IF, "local_surface", lambda q, w, pose, prep=None: "surface")
+    monkeypatch.setattr(IF, "_local_features", lambda s, p: (dict(local or {}), list(local_rivals)))
+    monkeypatch.setattr(IF, "_rival_features", lambda r, w, p, prep, peak: (dict(far or {}), list(far_rivals)))
+    q = NS(valid=np.ones((2, 2), bool))
+    return NS(pose=Pose2D(0.0, 0.0, 0.0), query=q, alignment=None, frames_used=1)
+
+
+def test_each_runner_up_becomes_a_hypothesis_seen_from_itself(monkeypatch):
+    slide, flip, weak = Pose2D(5.0, 0.0, 0.0), Pose2D(0.0, 0.0, math.pi), Pose2D(9.0, 0.0, 0.0)
+    look, low = Pose2D(200.0, 0.0, 0.0), Pose2D(-200.0, 0.0, 0.0)
+    cell, poor = Pose2D(0.0, 300.0, 0.0), Pose2D(0.0, -300.0, 0.0)
+    result = _stub_evidence(
+        monkeypatch, local={"local_peak": 0.8, "slide_gap": 0.05, "flip_gap": 0.03},
+        local_rivals=[(slide, 0.75, "slide"), (flip, 0.77, "flip"), (weak, 0.7, "slide")],
+        far={"coarse_gap": 0.06, "latest_gap": 0.04}, far_rivals=[(look, 0.74, "coarse"), (low, 0.7, "coarse")],
+        fine={"final_score": 0.6, "rival_gap": 0.05}, rivals=[(cell, 0.55, "cell (1, 2)"), (poor, 0.5, "refined")])
+    ev = IF.evidence(result, None)
+    assert ev.problem == ""
+    got = {src: (p, f, round(gap, 9)) for p, src, f, gap in ev.hypotheses}
+    assert set(got) == {"slide", "flip", "coarse", "cell (1, 2)"}  # the ones 0.1 below left out (> 0.08)
+    p, f, gap = got["slide"]
+    assert p == slide and gap == -0.05 and f["local_peak"] == 0.75
+    assert f["slide_gap"] == pytest.approx(-0.05) and f["flip_gap"] == 0.03
+    p, f, gap = got["flip"]
+    assert p == flip and gap == -0.03 and f["flip_gap"] == pytest.approx(-0.03) and f["slide_gap"] == 0.05
+    p, f, gap = got["coarse"]
+    assert p == look and gap == -0.06 and f["local_peak"] == 0.74
+    assert f["coarse_gap"] == pytest.approx(-0.06) and f["latest_gap"] == -0.04  # the latest frame's view turned
+    p, f, gap = got["cell (1, 2)"]
+    assert p == cell and gap == -0.05 and f["final_score"] == 0.55 and f["rival_gap"] == pytest.approx(-0.05)
+    assert f["local_peak"] == pytest.approx(0.75)  # the answer's local peak moved by the rival's gap
+
+
+def test_a_broken_fine_surface_and_no_local_surface_are_reported(monkeypatch):
+    result = _stub_evidence(monkeypatch)
+    result.alignment = NS(debug={"level0_best_surface": np.array([[0.5, np.nan]])}, pose=None)
+    assert IF.evidence(result, None).problem == "integrity: the fine stage's score surface holds NaN"
+    result = _stub_evidence(monkeypatch)
+    monkeypatch.setattr(IF, "local_surface", lambda q, w, pose, prep=None: None)
+    ev = IF.evidence(result, None)
+    assert ev.features["local_peak"] == -1.0 and ev.features["along_m"] == IF.LOCAL_RADIUS_M
+
+
+# --- the surfaces on a rendered scene ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def scene():
+    from conftest import junction_window
+
+    from bevclassic.raster import render_query
+
+    pose, window, _ = junction_window()
+    return pose, window, render_query(window, pose)
+
+
+def test_the_local_surface_places_each_score_at_its_world_position(scene):
+    pose, window, query = scene
+    off = Pose2D(pose.x + 3.0, pose.y - 5.0, pose.yaw)  # the truth 3 m west and 5 m north of the centre
+    surf = IF.local_surface(query, window, off)
+    d = np.hypot(surf.xy[..., 0] - off.x, surf.xy[..., 1] - off.y)
+    i, j = np.unravel_index(int(np.argmax(np.where(d <= IF.LOCAL_RADIUS_M, surf.same, -np.inf))), d.shape)
+    assert math.hypot(surf.xy[i, j, 0] - pose.x, surf.xy[i, j, 1] - pose.y) <= 1.0
+
+
+def test_a_rival_s_peak_is_searched_within_its_radius_only(scene):
+    pose, window, query = scene
+    prep = IF._prepared(query, window)
+    # the truth lies 4.95 m from this centre, inside the 4 m search's square but outside its disc
+    cx, cy = pose.x + 3.5, pose.y + 3.5
+    score, at = IF._peak_near(prep, window, cx, cy, (pose.yaw,), 4.0)
+    assert math.hypot(at.x - cx, at.y - cy) <= 4.0
+    best, _ = IF._peak_near(prep, window, pose.x, pose.y, (pose.yaw,), 1.0)
+    assert best > score + 0.05
