@@ -1,0 +1,203 @@
+"""Kill tests for the mut25 audit of retrieval/{place_search,places,descriptors,_matched,correlation}.py: the
+place search's verdict on hand-made traces, and the retrieval helpers on inputs whose answer is known by hand."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bevclassic.geometry import Pose2D
+from bevclassic.retrieval.place_search import place_search_verdict
+
+TRUTH = Pose2D(100.0, 0.0, 0.0)
+
+
+def _trace(pairs=(), second=None, shortlist=((100.0, 0.0),), best=((100.0, 0.0),), rank=(0.5,), sent=1, max_pairs=2,
+           second_shortlist=None):
+    t = {"shortlist_xy": np.array(shortlist, float).reshape(-1, 2), "best_xy": np.array(best, float).reshape(-1, 2),
+         "rank_score": np.array(rank, float), "pairs": list(pairs), "places_sent": sent, "max_pairs": max_pairs,
+         "rescore": True}
+    if second is not None:
+        t["second_pairs"] = list(second)
+    if second_shortlist is not None:
+        t["second_shortlist_xy"] = np.array(second_shortlist, float).reshape(-1, 2)
+    return t
+
+
+def test_an_answer_exactly_found_m_off_is_found():
+    v = place_search_verdict(_trace(), TRUTH, Pose2D(102.0, 0.0, 0.0))
+    assert v["stage"] == "found" and v["error_m"] == 2.0
+    assert place_search_verdict(_trace(), TRUTH, Pose2D(102.5, 0.0, 0.0))["stage"] != "found"
+
+
+def test_a_pair_at_the_truth_is_ranked_by_score_among_both_passes():
+    pairs = [(0.7, 100.0, 0.0, 0.0), (0.9, 0.0, 0.0, 0.0), (0.8, 50.0, 0.0, 0.0)]
+    v = place_search_verdict(_trace(pairs), TRUTH)
+    assert (v["stage"], v["pair_rank"], v["pairs"]) == ("pair rank", 2, 3)  # third by score, 2 refined
+    assert place_search_verdict(_trace(pairs, max_pairs=3), TRUTH)["stage"] == "refine/re-rank"
+    # only the second pass found the truth's pair
+    v = place_search_verdict(_trace(pairs[1:], second=pairs[:1], max_pairs=3), TRUTH)
+    assert (v["stage"], v["pair_rank"], v["second_pass"]) == ("refine/re-rank", 2, True)
+
+
+def test_a_pair_s_heading_is_compared_the_short_way_round_and_its_position_within_pair_m():
+    truth = Pose2D(100.0, 0.0, math.pi - 0.01)
+    v = place_search_verdict(_trace([(0.9, 100.0, 0.0, -math.pi + 0.01)]), truth)
+    assert v["pair_rank"] == 0
+    v = place_search_verdict(_trace([(0.9, 108.0, 0.0, 0.0)]), TRUTH)  # 8 m off: no pair at the truth
+    assert v["pair_rank"] is None
+
+
+def test_where_a_truth_without_a_pair_was_lost():
+    # the shortlist's place 12 m from the truth is near it
+    v = place_search_verdict(_trace(shortlist=((112.0, 0.0),), best=((300.0, 0.0),)), TRUTH)
+    assert (v["stage"], v["shortlist_rank"]) == ("4 m offset", 0)
+    # no place near the truth in the first shortlist, one in the deeper one
+    v = place_search_verdict(_trace(shortlist=((500.0, 0.0),), second_shortlist=((100.0, 5.0),)), TRUTH)
+    assert (v["stage"], v["second_shortlist_rank"]) == ("not sent", 0)
+    assert place_search_verdict(_trace(shortlist=((500.0, 0.0),)), TRUTH)["stage"] == "shortlist"
+    # the place at the truth ranks second by its key; one place offered its pairs
+    lost = dict(shortlist=((100.0, 0.0), (500.0, 0.0)), best=((100.0, 0.0), (500.0, 0.0)), rank=(0.5, 0.9))
+    v = place_search_verdict(_trace(sent=1, **lost), TRUTH)
+    assert (v["stage"], v["order_rank"]) == ("not sent", 1)
+    assert place_search_verdict(_trace(sent=2, **lost), TRUTH)["stage"] == "pair"
+
+
+# --- the place index on five hand-made places -------------------------------------------------------------
+def _places():
+    """One channel, two rings, harmonics 0 and 1. Ring 0's magnitude: 1 at (0, 0), 0.9 at (6, 0) (the first's
+    10 m block), 1.5 at (15, 0), 0 at (50, 0), 2 at (0, 50); ring 1: 5 at the second place, else 0."""
+    from bevclassic.retrieval.places import PlaceIndex
+
+    xy = np.array([[0.0, 0.0], [6.0, 0.0], [15.0, 0.0], [50.0, 0.0], [0.0, 50.0]], np.float32)
+    desc = np.zeros((5, 1, 2, 2), np.float32)
+    desc[:, 0, 0, 0] = [1.0, 0.9, 1.5, 0.0, 2.0]
+    desc[1, 0, 1, 0] = 5.0
+    coef = np.zeros((5, 1, 2, 1), np.complex64)
+    coef[0, 0, 0, 0] = 1.0
+    ones = np.ones((1, 2, 2), np.float32)
+    return PlaceIndex(xy, desc, 0 * ones, ones, np.array([0]), coef, ones)
+
+
+def _query(rings=1, ring1=3.0, phase=0.0):
+    from bevclassic.retrieval.places import QueryDescriptor
+
+    mag = np.zeros((1, 2, 2), np.float32)
+    mag[0, 0, 0] = 1.0
+    mag[0, 1, 0] = ring1  # beyond the observed rings: never compared
+    c = np.zeros((1, 2, 1), np.complex64)
+    c[0, 0, 0] = np.exp(-1j * phase)
+    return QueryDescriptor(mag, c, rings)
+
+
+def test_place_distances_are_squared_over_the_observed_rings_only():
+    d = _places().distances(_query().mag, 1)
+    np.testing.assert_allclose(d, [0.0, 0.01, 0.25, 1.0, 1.0], atol=1e-6)
+
+
+def test_the_best_places_are_one_per_block_most_similar_first():
+    idx, d = _places().best(_query(), 4, 10.0, with_distances=True)
+    # (6, 0) shares the 10 m block of (0, 0); (50, 0) and (0, 50) tie at 1, the lower index first
+    assert idx.tolist() == [0, 2, 3, 4]
+    np.testing.assert_allclose(d, [0.0, 0.25, 1.0, 1.0], atol=1e-6)
+
+
+def test_places_inside_a_window_include_its_edges():
+    assert _places().inside((0.0, 0.0, 15.0, 50.0)).xy.tolist() == [[0, 0], [6, 0], [15, 0], [0, 50]]
+
+
+def test_a_heading_profile_peaks_where_the_phases_line_up():
+    # the query's first harmonic turned by -90 deg against the place's: Re(e^{i (yaw - 90 deg)})
+    places, q = _places(), _query(phase=-math.pi / 2)
+    yaws = np.arange(8) * (math.pi / 4)
+    np.testing.assert_allclose(places.heading_profiles(q, np.array([0]), yaws)[0], np.cos(yaws - math.pi / 2),
+                               atol=1e-6)
+    np.testing.assert_allclose(places.phase_distances(q, np.array([0])), [0.0], atol=1e-6)
+
+
+def test_heading_indices_take_plateaus_and_repeat_the_best_when_short_of_maxima():
+    from bevclassic.retrieval.places import heading_indices
+
+    assert heading_indices(np.array([[1.0, 1.0, 0.0, -1.0, -2.0, -1.0]]), 2, 0).tolist() == [[0, 1]]
+    # one local maximum (3 at index 1) for two modes: the best twice, one step either side, circularly
+    got = heading_indices(np.array([[0.0, 3.0, 0.0, -1.0, -2.0, -1.0]]), 2, 1).tolist()
+    assert got == [[0, 1, 2, 0, 1, 2]]
+    assert heading_indices(np.array([[3.0, 0.0, -1.0, -2.0, -1.0, 0.0]]), 1, 1).tolist() == [[5, 0, 1]]
+
+
+# --- descriptors ------------------------------------------------------------------------------------------
+def test_ring_kernels_by_hand():
+    from bevclassic.retrieval.descriptors import ring_kernels
+
+    k = ring_kernels(4, 1.0, 2.0, 1, 1)
+    # 12 of the 16 pixel centres lie within 2 m (the corners at 2.12 m do not): unit mass
+    assert np.abs(k[0, 0]).sum() == pytest.approx(1.0)
+    assert k[0, 0, 0, 0] == 0 and k[0, 0, 0, 1] == pytest.approx(1 / 12)
+    # pixel (row 0, column 2) sits 0.5 m east and 1.5 m north of the centre
+    assert complex(k[0, 1, 0, 2]) == pytest.approx(np.exp(-1j * math.atan2(1.5, 0.5)) / 12, abs=1e-7)
+
+
+def test_a_descriptor_index_of_a_constant_map_has_a_floored_spread():
+    from bevclassic.retrieval.descriptors import DescriptorIndex
+
+    idx = DescriptorIndex.build(None, ["drivable_area"], np.ones((1, 1, 1, 3, 3), np.complex64), None)
+    assert idx.mean.ravel().tolist() == [1.0] and idx.std.ravel().tolist() == [pytest.approx(1e-6)]
+
+
+# --- the coarse matched filter ----------------------------------------------------------------------------
+def test_local_normalize_by_hand():
+    from bevclassic.retrieval._matched import local_normalize
+
+    rng = np.random.default_rng(3)
+    c = rng.random((9, 9)).astype(np.float32)
+    disc = np.ones((3, 3))
+    out = local_normalize(c[None], disc, floor=1e-3)[0]
+    block = c[3:6, 3:6].astype(float)
+    assert out[4, 4] == pytest.approx((c[4, 4] - block.mean()) / block.std(), rel=1e-4)
+    # a spread under the floor is the floor: 0.3 alone in a block of zeros, floor 0.5
+    one = np.zeros((1, 9, 9), np.float32)
+    one[0, 4, 4] = 0.3
+    assert local_normalize(one, disc, floor=0.5)[0, 4, 4] == pytest.approx((0.3 - 0.3 / 9) / 0.5, rel=1e-4)
+
+
+def test_matched_templates_are_zero_mean_and_weighted_over_their_support():
+    from bevclassic.retrieval._matched import _matched_templates
+
+    rng = np.random.default_rng(5)
+    w = np.zeros((1, 6, 6), np.float32)
+    w[0, 1:5, 1:4] = 1.0  # 12 pixels
+    vals = (rng.random((1, 3, 6, 6)) * w[:, None]).astype(np.float32)
+    q = _matched_templates(vals, w, np.array([1.0, 3.0, 5.0]), np.array([True, True, False]), None)
+    np.testing.assert_allclose(q.sum((2, 3)), 0.0, atol=1e-6)
+    # the active weights 1 and 3 normalised to 1/4 and 3/4; sum of squares (weight)^2 / n
+    np.testing.assert_allclose((q ** 2).sum((2, 3))[0], [(1 / 4) ** 2 / 12, (3 / 4) ** 2 / 12, 0.0], rtol=1e-4)
+    assert not q[..., w[0] == 0].any()
+
+
+def test_matched_templates_take_each_channel_s_own_support_group():
+    from bevclassic.retrieval._matched import _matched_templates
+
+    w = np.zeros((1, 2, 4, 4), np.float32)
+    w[0, 0, :2] = 1.0  # group 0: the top half
+    w[0, 1, 2:] = 1.0  # group 1: the bottom half
+    vals = np.zeros((1, 1, 4, 4), np.float32)
+    vals[0, 0, 3, 0] = 1.0
+    vals = vals * w[:, 1:2]
+    q = _matched_templates(vals, w, np.array([1.0]), np.array([True]), np.array([1]))
+    assert not q[0, 0, :2].any() and q[0, 0, 2:].any()
+
+
+# --- the exhaustive retriever's candidates ----------------------------------------------------------------
+def test_candidates_are_the_best_few_with_their_headings_wrapped():
+    from bevclassic.retrieval.correlation import build_candidates
+
+    cells = np.array([[0.9, 0.1, 0.1, 0.5], [0.1, 0.1, 0.1, 0.1]])
+    entries = [((0, 3), 0.5, 30.0, 10.0, 0.0, [(0.0, 0.5)]),
+               ((0, 0), 0.9, 0.0, 10.0, 1.5 * math.pi, [(1.5 * math.pi, 0.9), (0.5, 0.7)]),
+               ((1, 1), 0.1, 10.0, 0.0, 0.0, [(0.0, 0.1)])]
+    r = build_candidates(entries, cells, max_candidates=2, debug={})
+    assert [c.cell for c in r.candidates] == [(0, 0), (0, 3)]
+    assert r.candidates[0].pose.yaw == pytest.approx(-0.5 * math.pi)
+    np.testing.assert_allclose(r.candidates[0].headings, [(-0.5 * math.pi, 0.9), (0.5, 0.7)])
+    assert r.margin == pytest.approx((0.9 - 0.5) / 0.9)
