@@ -201,3 +201,42 @@ def test_candidates_are_the_best_few_with_their_headings_wrapped():
     assert r.candidates[0].pose.yaw == pytest.approx(-0.5 * math.pi)
     np.testing.assert_allclose(r.candidates[0].headings, [(-0.5 * math.pi, 0.9), (0.5, 0.7)])
     assert r.margin == pytest.approx((0.9 - 0.5) / 0.9)
+
+
+# --- the exhaustive retriever on the junction -------------------------------------------------------------
+@pytest.fixture(scope="module")
+def exhaustive():
+    from conftest import junction_window
+
+    from bevclassic.retrieval.correlation import CorrelationRetriever
+
+    pose, window, grid = junction_window()
+    r = CorrelationRetriever(CorrelationRetriever.Config(rotations=36))  # 10 deg headings
+    return pose, window, r, r.prepare(window, grid)
+
+
+@pytest.mark.parametrize("dyaw", [3.0, -4.0])
+def test_the_exhaustive_heading_is_refined_between_lattice_headings(exhaustive, dyaw):
+    from bevclassic.raster import render_query
+
+    pose, window, r, idx = exhaustive
+    truth = Pose2D(pose.x + 0.7, pose.y - 0.6, pose.yaw + math.radians(dyaw))
+    best = r.retrieve(render_query(window, truth), idx).candidates[0]
+    err = abs(math.degrees(math.remainder(best.pose.yaw - truth.yaw, 2 * math.pi)))
+    lattice = abs(math.remainder(math.degrees(truth.yaw), 10.0))  # the nearest 10 deg heading's error
+    assert err < lattice - 0.3
+    assert best.pose.distance(truth) < 0.6
+    assert best.headings[0][0] == best.pose.yaw  # the refined heading leads the candidate's headings
+
+
+def test_a_query_without_structure_or_observation_is_declined(exhaustive):
+    from bevclassic.raster import BEVRaster, render_query
+
+    pose, window, r, idx = exhaustive
+    q = render_query(window, pose)
+    flat = np.zeros_like(q.layers)
+    flat[q.classes.index("drivable_area")] = 1.0
+    res = r.retrieve(BEVRaster(flat, q.classes, q.frame, q.valid), idx)
+    assert not res.ok and "no structure" in res.reason
+    res = r.retrieve(BEVRaster(q.layers, q.classes, q.frame, np.zeros_like(q.valid)), idx)
+    assert not res.ok and "no valid pixels" in res.reason
