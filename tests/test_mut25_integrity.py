@@ -332,11 +332,16 @@ def test_a_table_rewritten_under_its_name_is_read_again(tmp_path):
     assert IT.load_model(cfg).intercept == 0.0
     path.write_text(json.dumps(dict(_model().to_dict(), intercept=0.25)))  # another size, another time
     assert IT.load_model(cfg).intercept == 0.25
-    area = tmp_path / "a.json"
+
+
+def test_an_area_correction_rewritten_under_its_name_is_read_again(tmp_path, monkeypatch):
+    monkeypatch.setattr(IT, "CALIBRATION_DIR", tmp_path)
+    cfg = _config()
+    area = tmp_path / "fast_area.json"
     area.write_text(json.dumps({"slope": 0.0, "shift": -1.0}))
-    assert IT._load_area(str(area), IT._stamp(area)).shift == -1.0
-    area.write_text(json.dumps({"slope": 0.0, "shift": -2.5}))
-    assert IT._load_area(str(area), IT._stamp(area)).shift == -2.5
+    assert IT.load_area_correction(cfg).shift == -1.0
+    area.write_text(json.dumps({"slope": 0.0, "shift": -2.25}))
+    assert IT.load_area_correction(cfg).shift == -2.25
 
 
 def test_a_window_under_twice_the_tuning_area_is_not_scaled():
