@@ -1,0 +1,105 @@
+"""Kill tests for the mut25 audit of lidar/icp.py: which starting guesses each sweep gets and what is kept of
+a registration (with the registration stubbed), and the registration itself on a simulated sweep moved by a
+known pose."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bevclassic.geometry import Pose2D
+from bevclassic.lidar import icp
+from bevclassic.lidar.icp import IcpConfig, Registration
+
+
+def _stub(monkeypatch, answers):
+    """``register_sweep`` answering in turn from ``answers``; returns the guesses it was given."""
+    asked = []
+    monkeypatch.setattr(icp, "accumulate", lambda placed: None)
+
+    def reg(cloud, target, guesses, config):
+        asked.append([(round(g.x, 6), round(g.y, 6)) for g in guesses])
+        return answers[len(asked) - 1]
+    monkeypatch.setattr(icp, "register_sweep", reg)
+    return asked
+
+
+def test_the_first_unplaced_sweep_starts_behind_and_the_next_at_constant_velocity(monkeypatch):
+    asked = _stub(monkeypatch, [Registration(Pose2D(-4.0, 0.0, 0.0), 0.9, 0.1),
+                                Registration(Pose2D(-8.1, 0.0, 0.0), 0.9, 0.1)])
+    placed, regs = icp.place_sweeps([("now", None), ("before", None), ("earlier", None)])
+    assert asked == [[(0.0, 0.0), (-3.0, 0.0), (-6.0, 0.0), (-9.0, 0.0)], [(-8.0, 0.0)]]
+    assert [p.x for _, p in placed] == [0.0, -4.0, -8.1] and regs[0] is None
+
+
+def test_refine_registers_a_given_pose_and_keeps_it_where_that_fails(monkeypatch):
+    asked = _stub(monkeypatch, [Registration(Pose2D(-4.2, 0.0, 0.0), 0.9, 0.1), Registration(None, reason="no")])
+    given = Pose2D(-4.0, 0.0, 0.0)
+    placed, regs = icp.place_sweeps([("now", None), ("a", given), ("b", Pose2D(-8.0, 0.0, 0.0))], refine=True)
+    assert asked == [[(-4.0, 0.0)], [(-8.0, 0.0)]]
+    assert [p.x for _, p in placed] == [0.0, -4.2, -8.0] and not regs[2].ok
+    _stub(monkeypatch, [])
+    placed, regs = icp.place_sweeps([("now", None), ("a", given)])
+    assert [p.x for _, p in placed] == [0.0, -4.0] and regs == [None, None]
+    _stub(monkeypatch, [Registration(None, reason="no")])
+    placed, regs = icp.place_sweeps([("now", None), ("lost", None)])
+    assert [c for c, _ in placed] == ["now"] and not regs[1].ok
+
+
+def test_icp_options_are_checked():
+    with pytest.raises(ValueError, match="min_fitness"):
+        IcpConfig(min_fitness=1.5)
+    with pytest.raises(ValueError, match="normal_max_nn"):
+        IcpConfig(normal_max_nn=2)
+
+
+# --- registration on a simulated sweep ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sweep():
+    pytest.importorskip("open3d")
+    from bevclassic.lidar.simulate import simulate_sweep
+    from bevclassic.synth import make_town
+    from bevclassic.synth.poses import sample_drive_pose
+
+    town = make_town(3, size_m=400.0)
+    rng = np.random.default_rng(5)
+    return simulate_sweep(town, sample_drive_pose(town, rng), rng=rng)
+
+
+def _seen_from(cloud, pose):
+    """``cloud`` (in the target frame) as a sensor whose ego frame is at ``pose`` in it sees it."""
+    return cloud.transformed(np.linalg.inv(icp._matrix(pose)))
+
+
+def test_a_sweep_moved_by_a_known_pose_is_registered_to_it(sweep):
+    truth = Pose2D(-1.0, 0.5, math.radians(5.0))
+    r = icp.register_sweep(_seen_from(sweep, truth), sweep)
+    assert r.ok and r.pose.distance(truth) < 0.1
+    assert math.degrees(r.pose.yaw) == pytest.approx(5.0, abs=0.3)
+
+
+def test_the_step_is_measured_from_the_starting_guess_the_best_of_several(sweep):
+    truth = Pose2D(-10.0, 0.0, 0.0)
+    src = _seen_from(sweep, truth)
+    r = icp.register_sweep(src, sweep, [Pose2D(60.0, 40.0, 0.0), Pose2D(-9.5, 0.0, 0.0)], IcpConfig(max_step_m=5.0))
+    assert r.ok and r.pose.distance(truth) < 0.1
+
+
+def test_too_few_points_or_too_little_overlap_is_no_registration(sweep):
+    from bevclassic.lidar.io import PointCloud
+
+    few = PointCloud(sweep.xyz[:20])
+    r = icp.register_sweep(few, sweep)
+    assert not r.ok and r.reason.startswith("too few points")
+    # every point copied 30 m up, where the target has nothing: about half the source finds no correspondence
+    src = _seen_from(sweep, Pose2D(-1.0, 0.5, 0.0))
+    lifted = PointCloud(np.vstack([src.xyz, src.xyz + np.float32([0.0, 0.0, 30.0])]), origins=src.origins)
+    r = icp.register_sweep(lifted, sweep, config=IcpConfig(min_fitness=0.8))
+    assert not r.ok and "min_fitness" in r.reason and 0.3 < r.fitness < 0.7
+
+
+def test_only_the_points_within_range_of_their_sensor_are_used(sweep):
+    near = icp._near(sweep, 10.0)
+    d = np.linalg.norm(sweep.xyz[:, :2] - sweep.origins[0, :2], axis=1)
+    assert len(near) == int((d <= 10.0).sum()) < len(sweep.xyz)
