@@ -103,3 +103,51 @@ def test_only_the_points_within_range_of_their_sensor_are_used(sweep):
     near = icp._near(sweep, 10.0)
     d = np.linalg.norm(sweep.xyz[:, :2] - sweep.origins[0, :2], axis=1)
     assert len(near) == int((d <= 10.0).sum()) < len(sweep.xyz)
+
+
+# --- the ground surface -----------------------------------------------------------------------------------
+def _ground():
+    """2 x 2 cells of 1 m from ego -1 m: rows ego x -0.5, 0.5; columns ego y -0.5, 0.5."""
+    from bevclassic.lidar.ground import GroundModel
+
+    return GroundModel(np.array([[0.0, 1.0], [2.0, 3.0]], np.float32), np.ones((2, 2), bool), 1.0, -1.0,
+                       np.array([0.0, 0.0, 1.0, 0.0]))
+
+
+def test_ground_height_is_bilinear_between_cell_centres_rows_along_ego_x():
+    g = _ground()
+    pts = np.array([[-0.5, -0.5], [0.5, -0.5], [-0.5, 0.5], [0.0, 0.0], [0.5, 0.0], [5.0, -5.0]])
+    np.testing.assert_allclose(g.height_at(pts), [0.0, 2.0, 1.0, 1.5, 2.5, 2.0], atol=1e-5)
+    np.testing.assert_allclose(g.height_above(np.array([[0.0, 0.0, 3.0]])), [1.5], atol=1e-5)
+
+
+def test_ground_cell_centres_in_ego_metres():
+    from bevclassic.lidar.ground import _cell_centres_ego
+
+    x, y = _cell_centres_ego(_ground().frame)
+    assert x.tolist() == [[-0.5, -0.5], [0.5, 0.5]] and y.tolist() == [[-0.5, 0.5], [-0.5, 0.5]]
+
+
+def test_cell_percentiles_by_nearest_rank():
+    from bevclassic.lidar.ground import cell_percentile
+
+    cell, vals = np.array([0, 0, 0, 1]), np.array([3.0, 1.0, 2.0, 5.0])
+    pct, count = cell_percentile(cell, vals, 3, 50.0)
+    assert pct[:2].tolist() == [2.0, 5.0] and math.isnan(pct[2]) and count.tolist() == [3, 1, 0]
+    assert cell_percentile(cell, vals, 3, 100.0)[0][:2].tolist() == [3.0, 5.0]
+    assert cell_percentile(cell, vals, 3, 0.0)[0][:2].tolist() == [1.0, 5.0]
+
+
+def test_the_ground_plane_is_never_a_wall():
+    from bevclassic.lidar.ground import fit_plane_ransac
+
+    rng = np.random.default_rng(2)
+    g = rng.uniform(-20, 20, (500, 2))
+    ground = np.c_[g, 0.1 * g[:, 0] + 2.0]
+    w = rng.uniform(-20, 20, (1500, 2))
+    wall = np.c_[np.full(1500, 5.0), w[:, 0], w[:, 1] + 10.0]  # three times the ground's points
+    plane = fit_plane_ransac(np.vstack([ground, wall]), distance=0.1, iterations=200, rng=rng)
+    # (the few wall points within 0.1 m of the ground line count as its inliers too)
+    np.testing.assert_allclose(plane, np.array([-0.1, 0.0, 1.0, -2.0]) / math.hypot(0.1, 1.0), atol=1e-3)
+    flat = fit_plane_ransac(wall, distance=0.1, iterations=50, rng=rng)  # no near-level plane at all
+    np.testing.assert_allclose(flat, [0.0, 0.0, 1.0, -np.median(wall[:, 2])])
