@@ -151,3 +151,82 @@ def test_the_ground_plane_is_never_a_wall():
     np.testing.assert_allclose(plane, np.array([-0.1, 0.0, 1.0, -2.0]) / math.hypot(0.1, 1.0), atol=1e-3)
     flat = fit_plane_ransac(wall, distance=0.1, iterations=50, rng=rng)  # no near-level plane at all
     np.testing.assert_allclose(flat, [0.0, 0.0, 1.0, -np.median(wall[:, 2])])
+
+
+# --- point clouds and their reading -----------------------------------------------------------------------
+def test_a_transformed_cloud_moves_its_points_origin_and_sweep_poses():
+    from bevclassic.lidar.io import PointCloud
+
+    T = icp._matrix(Pose2D(10.0, 0.0, math.pi / 2))
+    c = PointCloud(np.array([[1.0, 0.0, 2.0]], np.float32), origins=[[1.0, 0.0, 0.0]], sweep_poses=np.eye(4)[None])
+    m = c.transformed(T)
+    np.testing.assert_allclose(m.xyz, [[10.0, 1.0, 2.0]], atol=1e-5)
+    np.testing.assert_allclose(m.origins, [[10.0, 1.0, 0.0]], atol=1e-9)
+    np.testing.assert_allclose(m.sweep_poses[0], T, atol=1e-12)
+    both = PointCloud.concatenate([PointCloud(c.xyz, n_dropped=2), PointCloud(c.xyz, n_dropped=3)])
+    assert len(both) == 2 and both.n_dropped == 5
+
+
+def test_a_reader_s_columns_are_cleaned_by_their_rules():
+    from bevclassic.errors import InputError
+    from bevclassic.lidar.io import _clean
+
+    xyz = np.array([[1.0, 2.0, 0.0], [3.0, 1.0, 0.0], [np.nan, 0.0, 0.0], [2.0, 2.0, 0.5]])
+    c = _clean("f.bin", xyz, np.array([1.0, 2.0, 3.0, 65535.0]), np.array([0.0, 1.0, 2.0, 3.0]), 3)
+    assert len(c) == 3 and c.n_dropped == 1 and c.ring.tolist() == [0, 1, 3]
+    with pytest.raises(InputError, match="outside 0..65535"):
+        _clean("f.bin", xyz, np.array([1.0, 2.0, 3.0, 65536.0]), None, 1)
+    with pytest.raises(InputError, match="at least 4 are needed"):
+        _clean("f.bin", xyz, None, None, 4)
+    # a column of NaN is no intensity: the points stand
+    assert _clean("f.bin", xyz[[0, 1, 3]], np.full(3, np.nan), None, 3).intensity is None
+    # one point of four beyond 500 m is no other unit
+    far = np.array([[1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0], [600.0, 0.0, 0.0]])
+    assert len(_clean("f.bin", far, None, None, 1)) == 4
+    # laser indices that are fractions or past int16 are no rings
+    assert _clean("f.bin", far, None, np.array([0.0, 1.5, 2.0, 3.0]), 1).ring is None
+    assert _clean("f.bin", far, None, np.array([0, 1, 2, 40000]), 1).ring is None
+
+
+# --- the lidar BEV's cell statistics ------------------------------------------------------------------------
+def test_cell_statistics_by_hand():
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.lidar.bev import _cell_stats, _disk
+    from bevclassic.lidar.io import PointCloud
+
+    frame = EgoFrame((2, 2), 1.0)  # row 0 ahead (x 0..1), column 0 to the left (y 0..1)
+    xyz = np.array([[0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, -0.5, 0.0], [10.0, 10.0, 0.0]], np.float32)
+    cloud = PointCloud(xyz, intensity=np.array([10.0, 20.0, 30.0, 99.0]))
+    hgt = np.array([0.1, 1.0, 0.05, 0.0])
+    ground = np.array([True, False, True, True])
+    paint = np.array([0.3, 0.9, 0.7, 0.5])
+    s = _cell_stats(frame, cloud, hgt, _ground(), ground, paint)
+    nan = float("nan")
+    assert s.count.tolist() == [[2, 0], [0, 1]] and s.ground_count.tolist() == [[1, 0], [0, 1]]
+    np.testing.assert_allclose(s.min_height, [[0.1, nan], [nan, 0.05]], rtol=1e-6)
+    np.testing.assert_allclose(s.max_height, [[1.0, nan], [nan, 0.05]], rtol=1e-6)
+    np.testing.assert_allclose(s.mean_intensity, [[15.0, nan], [nan, 30.0]], rtol=1e-6)
+    np.testing.assert_allclose(s.paint_score, [[0.3, nan], [nan, 0.7]], rtol=1e-6)  # ground returns only
+    assert _disk(1).sum() == 9 and _disk(2).sum() == 21
+
+
+def test_an_unknown_fusion_is_refused():
+    from bevclassic.lidar.bev import LidarBEVConfig, lidar_bev
+    from bevclassic.lidar.io import PointCloud
+
+    with pytest.raises(ValueError, match="fusion must be"):
+        lidar_bev(PointCloud(np.zeros((3, 3), np.float32)), config=LidarBEVConfig(fusion="max"))
+
+
+# --- canvases -----------------------------------------------------------------------------------------------
+def test_ego_pixels_and_warps_by_hand():
+    from bevclassic.geometry import EgoFrame, warp_layers
+
+    f = EgoFrame((4, 6), 1.0)
+    # 1 m ahead and 2 m to the left of the centre: 1 pixel up and 2 left of (3, 2)
+    np.testing.assert_allclose(f.to_pixel([1.0, 2.0]), [1.0, 1.0])
+    shift = np.array([[1.0, 0.0, 10.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # everything 10 px right: off canvas
+    out = warp_layers(np.ones((2, 3), np.float32), shift, (2, 3), fill=0.25)
+    assert out.tolist() == [[0.25] * 3] * 2
+    b = warp_layers(np.ones((2, 3), bool), np.eye(3), (2, 3), interpolation="linear")
+    assert b.dtype == np.float32
