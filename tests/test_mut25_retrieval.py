@@ -240,3 +240,17 @@ def test_a_query_without_structure_or_observation_is_declined(exhaustive):
     assert not res.ok and "no structure" in res.reason
     res = r.retrieve(BEVRaster(q.layers, q.classes, q.frame, np.zeros_like(q.valid)), idx)
     assert not res.ok and "no valid pixels" in res.reason
+
+
+def test_supersampling_rotates_the_query_from_finer_pixels(exhaustive):
+    from bevclassic.raster import render_query
+    from bevclassic.retrieval.correlation import CorrelationRetriever
+
+    pose, window, r, idx = exhaustive
+    q = render_query(window, pose)
+    fine = CorrelationRetriever(CorrelationRetriever.Config(rotations=36, supersample=2))
+    v1, _ = r.score_volume(q, idx)
+    v2, _ = fine.score_volume(q, idx)
+    # the same peak, other values: the templates were drawn from the query at 1 m, not at 2 m
+    assert np.unravel_index(np.argmax(v1), v1.shape) == np.unravel_index(np.argmax(v2), v2.shape)
+    assert np.abs(v1 - v2).max() > 1e-3
