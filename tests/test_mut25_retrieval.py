@@ -254,3 +254,20 @@ def test_supersampling_rotates_the_query_from_finer_pixels(exhaustive):
     # the same peak, other values: the templates were drawn from the query at 1 m, not at 2 m
     assert np.unravel_index(np.argmax(v1), v1.shape) == np.unravel_index(np.argmax(v2), v2.shape)
     assert np.abs(v1 - v2).max() > 1e-3
+
+
+def test_every_candidate_s_pose_lies_in_its_own_cell(exhaustive):
+    from conftest import junction_window
+
+    from bevclassic.raster import render_query
+    from bevclassic.retrieval import _common as C
+
+    pose, window, r, idx = exhaustive
+    grid = junction_window()[2]
+    x0, cw = grid.window[0], grid.cell_size[0]
+    edge = x0 + round((pose.x - x0) / cw) * cw
+    # the truth 0.3 m east of a cell edge: the western cell's best placement is at its edge, and its sub-pixel
+    # peak lies across it
+    res = r.retrieve(render_query(window, Pose2D(edge + 0.3, pose.y, pose.yaw)), idx)
+    assert len(res.candidates) >= 3
+    assert [C.cell_of_point(grid, (c.pose.x, c.pose.y)) for c in res.candidates] == [c.cell for c in res.candidates]
