@@ -271,3 +271,36 @@ def test_every_candidate_s_pose_lies_in_its_own_cell(exhaustive):
     res = r.retrieve(render_query(window, Pose2D(edge + 0.3, pose.y, pose.yaw)), idx)
     assert len(res.candidates) >= 3
     assert [C.cell_of_point(grid, (c.pose.x, c.pose.y)) for c in res.candidates] == [c.cell for c in res.candidates]
+
+
+def test_query_ring_coefficients_average_over_the_observed_part_of_each_ring():
+    from types import SimpleNamespace as NS
+
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.retrieval.descriptors import _query_coefficients
+
+    weight = np.zeros((4, 4), np.float32)
+    weight[:, :2] = 1.0  # the left half: 6 of the 12 pixel centres within 2 m
+    q = NS(frame=EgoFrame((4, 4), 1.0), values=weight[None].copy(), weight=weight)
+    coef, cover = _query_coefficients(q, 2.0, 1, 0)
+    assert cover.tolist() == [0.5] and coef[0, 0, 0] == pytest.approx(1.0)
+
+
+def test_a_ring_observed_exactly_min_ring_coverage_takes_part(exhaustive):
+    from bevclassic.raster import BEVRaster, render_query
+    from bevclassic.retrieval.descriptors import DescriptorRetriever
+
+    pose, window, _, _ = exhaustive
+    r = DescriptorRetriever(DescriptorRetriever.Config(mode="cells", rings=1, harmonics=1, min_ring_coverage=0.5))
+    q = render_query(window, pose)
+    left = q.frame.pixel_centers_ego()[..., 1] > 0  # the left half of the query, symmetric about its axis
+    res = r.retrieve(BEVRaster(q.layers, q.classes, q.frame, left), r.prepare(window, _grid()))
+    assert res.ok
+    with pytest.raises(ValueError, match="multiple of resolution"):
+        DescriptorRetriever.Config(stride_m=3.0, resolution=2.0)
+
+
+def _grid():
+    from conftest import junction_window
+
+    return junction_window()[2]
