@@ -304,3 +304,34 @@ def _grid():
     from conftest import junction_window
 
     return junction_window()[2]
+
+
+def test_the_descriptor_retriever_finds_the_junction_and_its_heading(exhaustive):
+    from bevclassic.raster import render_query
+    from bevclassic.retrieval.descriptors import DescriptorRetriever
+
+    pose, window, _, _ = exhaustive
+    grid = _grid()
+    r = DescriptorRetriever()
+    res = r.retrieve(render_query(window, pose), r.prepare(window, grid))
+    best = res.candidates[0]
+    assert best.cell == (3, 6) and best.pose.distance(pose) < 4.0  # the 4 m stride
+    assert abs(math.degrees(math.remainder(best.pose.yaw - pose.yaw, 2 * math.pi))) < 6.0
+    # a cosine similarity, and the best heading of a candidate carries the candidate's score
+    assert -1.0 <= float(res.debug["surface"].min()) and float(res.debug["surface"].max()) <= 1.0 + 1e-6
+    assert all(c.headings[0][1] == pytest.approx(c.score) for c in res.candidates)
+
+
+def test_cell_centre_descriptors_sit_at_the_cell_centres_of_a_rectangular_grid(exhaustive):
+    from bevclassic.grid import SearchGrid
+    from bevclassic.raster import render_query
+    from bevclassic.retrieval.descriptors import DescriptorRetriever, _cell_centre_positions
+
+    pose, window, _, _ = exhaustive
+    grid = SearchGrid(_grid().window, (10, 5))  # 50 m x 100 m cells
+    r = DescriptorRetriever(DescriptorRetriever.Config(mode="cells"))
+    res = r.retrieve(render_query(window, pose), r.prepare(window, grid))
+    for c in res.candidates:
+        assert (c.pose.x, c.pose.y) == pytest.approx(grid.cell_center(*c.cell))
+    square = _grid()
+    assert tuple(_cell_centre_positions(square, None).world(0, 0)) == pytest.approx(square.cell_center(0, 0))
