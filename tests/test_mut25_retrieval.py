@@ -335,3 +335,52 @@ def test_cell_centre_descriptors_sit_at_the_cell_centres_of_a_rectangular_grid(e
         assert (c.pose.x, c.pose.y) == pytest.approx(grid.cell_center(*c.cell))
     square = _grid()
     assert tuple(_cell_centre_positions(square, None).world(0, 0)) == pytest.approx(square.cell_center(0, 0))
+
+
+# --- the place search's ordering, on stubbed places -------------------------------------------------------
+def test_places_are_ranked_by_their_best_score_less_the_descriptor_prior():
+    from types import SimpleNamespace as NS
+
+    from bevclassic.retrieval.place_search import PlaceSearch
+
+    best = np.array([[0.1, 0.8], [0.5, 0.2]])
+    me = NS(config=NS(place_prior_weight=0.5), median=2.0)
+    np.testing.assert_allclose(PlaceSearch._ranked(me, best, np.array([1.0, 4.0])), [0.8 - 0.25, 0.5 - 1.0])
+    me.median = 0.0  # every distance 0: no prior
+    np.testing.assert_allclose(PlaceSearch._ranked(me, best, np.array([0.0, 0.0])), [0.8, 0.5])
+
+
+def _rows(pairs_of):
+    """A ``_mode_rows`` stub: each place of ``top`` with the pairs ``pairs_of[part][place]``."""
+    return lambda part, top: iter([(int(p), list(pairs_of[part][int(p)])) for p in top])
+
+
+def test_mode_pairs_stop_at_the_place_that_fills_the_budget():
+    from types import SimpleNamespace as NS
+
+    from bevclassic.retrieval.place_search import PlaceSearch
+
+    me = NS(_mode_rows=_rows({"A": [["a", "b"], ["c"], ["d", "e"]]}))
+    assert PlaceSearch._mode_pairs(me, "A", np.arange(3), 3) == (["a", "b", "c"], 2)
+    assert PlaceSearch._mode_pairs(me, "A", np.arange(3), math.inf) == (["a", "b", "c", "d", "e"], 3)
+
+
+def test_merged_pairs_follow_the_places_keys_an_earlier_part_first_on_ties():
+    from types import SimpleNamespace as NS
+
+    from bevclassic.retrieval.place_search import PlaceSearch
+
+    me = NS(_mode_rows=_rows({"A": [["a0"], ["a1"], ["a2"]], "B": [["b0", "b0'"], ["b1"]]}))
+    parts = [("A", np.array([0, 1, 2]), np.array([0.9, 0.7, 0.5])), ("B", np.array([0, 1]), np.array([0.7, 0.6]))]
+    assert PlaceSearch._merged_pairs(me, parts, 10) == ["a0", "a1", "b0", "b0'", "b1", "a2"]
+    assert PlaceSearch._merged_pairs(me, parts, 3) == ["a0", "a1", "b0"]
+
+
+def test_a_second_pass_the_first_pass_s_leftovers_fill_is_rescored_from_them_alone():
+    from types import SimpleNamespace as NS
+
+    from bevclassic.retrieval.place_search import PlaceSearch
+
+    me = NS(config=NS(place_rescore_pairs=2), by_coarse=["p1", "p2", "p3", "p4"],
+            _rescore=lambda pairs, limit: (pairs, limit))
+    assert PlaceSearch._deeper(me, 2) == (["p3", "p4"], 2)
