@@ -384,3 +384,13 @@ def test_a_second_pass_the_first_pass_s_leftovers_fill_is_rescored_from_them_alo
     me = NS(config=NS(place_rescore_pairs=2), by_coarse=["p1", "p2", "p3", "p4"],
             _rescore=lambda pairs, limit: (pairs, limit))
     assert PlaceSearch._deeper(me, 2) == (["p3", "p4"], 2)
+
+
+def test_pairs_are_written_as_world_positions_row_then_column():
+    from types import SimpleNamespace as NS
+
+    from bevclassic.retrieval.place_search import _world_pairs
+
+    # a lattice of 2 m from (100, 500): column -> east, row -> south
+    pc = NS(world=lambda r, c: np.stack([100.0 + 2.0 * np.asarray(c, float), 500.0 - 2.0 * np.asarray(r, float)], -1))
+    assert _world_pairs(pc, [(0.5, 1, 4, 0.25)]) == [(0.5, 108.0, 498.0, 0.25)]
