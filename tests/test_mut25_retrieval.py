@@ -394,3 +394,43 @@ def test_pairs_are_written_as_world_positions_row_then_column():
     # a lattice of 2 m from (100, 500): column -> east, row -> south
     pc = NS(world=lambda r, c: np.stack([100.0 + 2.0 * np.asarray(c, float), 500.0 - 2.0 * np.asarray(r, float)], -1))
     assert _world_pairs(pc, [(0.5, 1, 4, 0.25)]) == [(0.5, 108.0, 498.0, 0.25)]
+
+
+def test_the_phase_distance_is_added_to_the_magnitude_distance():
+    places = _places()
+    q = _query(phase=math.radians(5.0))  # 5 deg off the 10 deg lattice of the phase headings
+    ph = 2.0 * (1.0 - math.cos(math.radians(5.0)))
+    np.testing.assert_allclose(places.phase_distances(q, np.array([0])), [ph], rtol=1e-4)
+    # weight 10: the first place's 0 + 10 ph = 0.076 passes the second's 0.01, which now stands for their block
+    idx, d = places.best(q, 4, 10.0, phase_weight=10.0, pool=5, with_distances=True)
+    assert idx.tolist() == [1, 2, 3, 4]
+    np.testing.assert_allclose(d, [0.01, 0.25, 1.0, 1.0], atol=1e-5)
+
+
+def _ring_query(weight, values):
+    from types import SimpleNamespace as NS
+
+    from bevclassic.geometry import EgoFrame
+
+    return NS(frame=EgoFrame((4, 4), 1.0), values=values[None].astype(np.float32), weight=weight.astype(np.float32))
+
+
+def test_a_query_descriptor_keeps_the_rings_observed_from_the_centre_out():
+    from bevclassic.retrieval.places import query_descriptor
+
+    places = _places()
+    # 4 x 4 pixels of 1 m, rings 0-1 m (the 4 centre pixels) and 1-2 m (8 more); the ring 1-2 m half observed
+    centre = np.zeros((4, 4), bool)
+    centre[1:3, 1:3] = True
+    half = np.zeros((4, 4), bool)
+    half[:, :2] = True
+    w = (centre | half).astype(float)
+    ahead = np.zeros((4, 4))
+    ahead[:2] = 1.0  # something ahead: a first harmonic
+    q = query_descriptor(_ring_query(w, w * ahead), places, None, radius_m=2.0, min_coverage=0.5)
+    assert q.rings == 2 and np.abs(q.coef[0, 1]).max() > 0
+    q = query_descriptor(_ring_query(w, w * ahead), places, None, radius_m=2.0, min_coverage=0.6)
+    assert q.rings == 1 and not q.coef[0, 1].any() and np.abs(q.coef[0, 0]).max() > 0
+    outer = (~centre).astype(float)  # the centre unobserved: no ring counts, however well the rest is seen
+    assert query_descriptor(_ring_query(outer, outer * ahead), places, None, radius_m=2.0,
+                            min_coverage=0.5).rings == 0
