@@ -434,3 +434,28 @@ def test_a_query_descriptor_keeps_the_rings_observed_from_the_centre_out():
     outer = (~centre).astype(float)  # the centre unobserved: no ring counts, however well the rest is seen
     assert query_descriptor(_ring_query(outer, outer * ahead), places, None, radius_m=2.0,
                             min_coverage=0.5).rings == 0
+
+
+def test_marking_channels_are_described_over_their_first_marking_rings_only():
+    from test_retrieval import toy_town
+
+    from bevclassic.retrieval import _features as F
+    from bevclassic.retrieval import places as P
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    town = toy_town(seed=3, size_m=200.0)
+    r = PyramidRetriever()
+    canvas = F.map_canvas(town, town.frame.bounds, r.specs, resolution=4.0, pad=13, edge_sigma_m=3.0)
+    kw = dict(radius_m=50.0, rings=5, harmonics=2, stride_m=8.0, map_bounds=town.frame.bounds)
+    pi = P.build_places(canvas, r.specs, marking_rings=2, **kw)
+    marking = [k for k, c in enumerate(pi.channels) if all(x in P.MARKING_CLASSES for x in r.specs[c].classes)]
+    assert marking and (pi.scale[marking, :2] > 0).all() and not pi.scale[marking, 2:].any()
+    assert P.build_places(canvas, r.specs, marking_rings=5, **kw).scale[marking].all()  # every ring
+
+
+def test_the_local_matched_filter_needs_runs_that_divide_the_headings():
+    from bevclassic.retrieval.places import local_matched_filter
+
+    t = np.ones((4, 1, 2, 2), np.float32)
+    with pytest.raises(ValueError, match="run must be >= 1 and divide the 3 headings"):
+        local_matched_filter(t, np.ones((1, 6, 6), np.float32), [(0, 0)], 2, np.array([[0, 1, 2]]), run=2)
