@@ -459,3 +459,28 @@ def test_the_local_matched_filter_needs_runs_that_divide_the_headings():
     t = np.ones((4, 1, 2, 2), np.float32)
     with pytest.raises(ValueError, match="run must be >= 1 and divide the 3 headings"):
         local_matched_filter(t, np.ones((1, 6, 6), np.float32), [(0, 0)], 2, np.array([[0, 1, 2]]), run=2)
+
+
+def test_a_place_search_records_each_place_s_best_offset_and_rescores_its_budget():
+    from test_retrieval import toy_town
+
+    from bevclassic.geometry import EgoFrame
+    from bevclassic.grid import SearchGrid
+    from bevclassic.raster import render_query
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    town = toy_town(seed=3, size_m=400.0)
+    r = PyramidRetriever(PyramidRetriever.Config(place_search_min_km2=0.0))
+    grid = SearchGrid.of_cell_size((0.0, 0.0, 400.0, 400.0), 50.0)
+    truth = Pose2D(203.0, 196.0, 0.7)
+    res = r.retrieve(render_query(town, truth, EgoFrame((200, 200), 0.5)), r.view(r.prepare_map(town), grid))
+    assert res.best.pose.distance(truth) < 1.0
+    tr = res.debug["place_search"]
+    sxy, bxy = np.asarray(tr["shortlist_xy"]), np.asarray(tr["best_xy"])
+    near = int(np.argmin(np.hypot(sxy[:, 0] - truth.x, sxy[:, 1] - truth.y)))
+    # the place nearest the truth finds its best 4 m offset at the truth
+    assert math.hypot(bxy[near, 0] - truth.x, bxy[near, 1] - truth.y) <= 2.0
+    # the first pass sends its places' pairs until the rescore's budget is filled, and rescores that many
+    assert len(tr["pairs"]) == r.config.place_rescore_pairs
+    v = place_search_verdict(tr, truth, res.best.pose)
+    assert v["stage"] == "found" and v["order_rank"] < tr["places_sent"]
