@@ -108,3 +108,17 @@ def test_an_earlier_sweep_is_moved_by_its_relative_pose_and_keeps_its_index():
     np.testing.assert_allclose(merged.xyz, [[1, 0, 0], [-2, 0, 0], [-1, 0, 0]], atol=1e-6)
     assert merged.sweep.tolist() == [0, 1, 1]
     np.testing.assert_allclose(merged.origins, [[0, 0, 0], [-3, 0, 0]], atol=1e-6)
+
+
+def test_a_sweep_without_a_relative_pose_is_placed_by_icp(monkeypatch):
+    from bevclassic.geometry import Pose2D
+    from bevclassic.lidar import icp
+    from bevclassic.lidar.accumulate import accumulate
+    from bevclassic.lidar.io import PointCloud
+
+    def placed(items):
+        return [(c, rel if rel is not None else Pose2D(-2.0, 0.0, 0.0)) for c, rel in items], []
+    monkeypatch.setattr(icp, "place_sweeps", placed)
+    cloud = PointCloud(np.array([[1.0, 0.0, 0.0]], np.float32))
+    merged = accumulate([(cloud, Pose2D(0.0, 0.0, 0.0)), (cloud, None)])
+    np.testing.assert_allclose(merged.xyz, [[1, 0, 0], [-1, 0, 0]], atol=1e-6)
