@@ -110,3 +110,25 @@ def test_an_even_gauss_filter_or_a_zero_epsilon_is_refused():
         _ecc(gauss_filter=4)
     with pytest.raises(ValueError, match="epsilon"):
         _ecc(epsilon=0.0)
+
+
+# --- the correlation aligner's refinement (mut24's never-run COR mutants) ----------------------------------
+@pytest.mark.parametrize("dx, dy, dyaw, seed_yaw", [(0.37, -0.23, 0.7, 4.0), (-0.61, 0.44, -1.6, 4.0),
+                                                    (1.3, 2.1, 3.3, 4.0), (0.37, -0.23, 0.7, 12.0)])
+def test_the_correlation_aligner_recovers_a_sub_pixel_sub_degree_truth(scene, dx, dy, dyaw, seed_yaw):
+    from bevclassic import registry
+    from bevclassic.raster import render_query
+    from bevclassic.retrieval import _common as C
+    from bevclassic.stages import Candidate
+
+    pose, window, _ = scene
+    from conftest import junction_window
+
+    grid = junction_window()[2]
+    truth = Pose2D(pose.x + dx, pose.y + dy, pose.yaw + math.radians(dyaw))
+    # the coarse seed 3.6 m and seed_yaw degrees off
+    seed = Pose2D(truth.x + 3.0, truth.y - 2.0, truth.yaw + math.radians(seed_yaw))
+    cand = Candidate(C.cell_of_point(grid, (truth.x, truth.y)), 0.5, seed, ((seed.yaw, 0.5),))
+    a = registry.create("aligner", "correlation").align(render_query(window, truth), window, grid, cand)
+    assert a.ok and a.pose.distance(truth) < 0.1
+    assert abs(math.degrees(math.remainder(a.pose.yaw - truth.yaw, 2 * math.pi))) < 0.15
