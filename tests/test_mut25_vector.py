@@ -105,3 +105,27 @@ def test_a_lanelet2_file_named_osm_is_read_as_lanelet2(tmp_path):
     plain = tmp_path / "plain.osm"
     plain.write_text("<?xml version='1.0'?>\n<osm version='0.6'>\n<node id='1' lat='49' lon='8'/>\n</osm>\n")
     assert guess_format(p) == "lanelet2" and guess_format(plain) == "osm"
+
+
+def test_a_wide_line_just_outside_the_frame_or_crossing_its_edge_at_45_deg_is_drawn_whole():
+    from shapely.geometry import LineString
+
+    from bevclassic.geometry import MapFrame
+    from bevclassic.vector.model import VectorMap, make_line
+    from bevclassic.vector.rasterize import rasterize
+
+    frame = MapFrame((0.0, 0.0, 20.0, 20.0), 0.5)
+    # a divider 0.5 m north of the frame, 3 m wide: its southern 1 m lies on the frame's top 2 rows
+    above = make_line([(0, 20.5), (20, 20.5)], id="above", cls="divider", width_m=3.0)
+    # a 6 m stop line at 45 deg in through the south edge and out through the east one: both of its square ends
+    # lie past the frame
+    diag = make_line([(0, -10), (30, 20)], id="diag", cls="stop_line", width_m=6.0)
+    r = rasterize(VectorMap((above, diag)), frame)
+    assert r.layer("divider")[:2].all() and not r.layer("divider")[2:].any()
+    band = LineString([(0, -10), (30, 20)]).buffer(2.6, cap_style="flat")  # 0.4 m inside its edges
+    rows, cols = np.mgrid[0:40, 0:40]
+    centres = np.stack([(cols + 0.5) * 0.5, 20.0 - (rows + 0.5) * 0.5], -1)
+    import shapely
+
+    inside = shapely.contains_xy(band, centres[..., 0], centres[..., 1])
+    assert inside[:, -1].any() and r.layer("stop_line")[inside].all()  # the east column too
