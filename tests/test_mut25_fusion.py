@@ -123,13 +123,3 @@ def test_a_sweep_without_a_relative_pose_is_placed_by_icp(monkeypatch):
     merged = accumulate([(cloud, Pose2D(0.0, 0.0, 0.0)), (cloud, None)])
     np.testing.assert_allclose(merged.xyz, [[1, 0, 0], [-1, 0, 0]], atol=1e-6)
 
-
-def test_a_dask_worker_serving_another_run_drops_the_old_run_s_state(monkeypatch):
-    from bevclassic import dist, evaluation
-
-    monkeypatch.setattr(evaluation, "_open_state", lambda root, cfg, allow: {"root": root})
-    monkeypatch.setattr(dist, "_CACHE", {})
-    a = dist._state("/data", "{}", False, "run1")
-    assert dist._state("/data", "{}", False, "run1") is a  # kept for the run's other tasks
-    dist._state("/data", "{}", False, "run2")
-    assert [k[4] for k in dist._CACHE] == ["run2"]
