@@ -122,4 +122,3 @@ def test_a_sweep_without_a_relative_pose_is_placed_by_icp(monkeypatch):
     cloud = PointCloud(np.array([[1.0, 0.0, 0.0]], np.float32))
     merged = accumulate([(cloud, Pose2D(0.0, 0.0, 0.0)), (cloud, None)])
     np.testing.assert_allclose(merged.xyz, [[1, 0, 0], [-1, 0, 0]], atol=1e-6)
-
