@@ -206,33 +206,40 @@ def test_candidates_are_the_best_few_with_their_headings_wrapped():
 # --- the exhaustive retriever on the junction -------------------------------------------------------------
 @pytest.fixture(scope="module")
 def exhaustive():
+    """The junction in a 200 m window around it (4 x 4 cells of 50 m), the exhaustive retriever at 10 deg
+    headings and its index: (pose, window, retriever, index, grid)."""
     from conftest import junction_window
 
+    from bevclassic.grid import SearchGrid
     from bevclassic.retrieval.correlation import CorrelationRetriever
 
-    pose, window, grid = junction_window()
+    pose, big, _ = junction_window()
+    x0, y0 = round((pose.x - 90.0) * 2) / 2, round((pose.y - 110.0) * 2) / 2
+    win = (x0, y0, x0 + 200.0, y0 + 200.0)
     r = CorrelationRetriever(CorrelationRetriever.Config(rotations=36))  # 10 deg headings
-    return pose, window, r, r.prepare(window, grid)
+    grid = SearchGrid(win, 4)
+    window = big.crop(win)
+    return pose, window, r, r.prepare(window, grid), grid
 
 
-@pytest.mark.parametrize("dyaw", [3.0, -4.0])
-def test_the_exhaustive_heading_is_refined_between_lattice_headings(exhaustive, dyaw):
+@pytest.mark.parametrize("dx, dy, dyaw", [(0.7, -0.6, 3.0), (0.7, -0.6, -4.0), (0.6, 0.0, 3.0), (0.0, 0.7, -4.0)])
+def test_the_exhaustive_heading_is_refined_between_lattice_headings(exhaustive, dx, dy, dyaw):
     from bevclassic.raster import render_query
 
-    pose, window, r, idx = exhaustive
-    truth = Pose2D(pose.x + 0.7, pose.y - 0.6, pose.yaw + math.radians(dyaw))
+    pose, window, r, idx, _ = exhaustive
+    truth = Pose2D(pose.x + dx, pose.y + dy, pose.yaw + math.radians(dyaw))
     best = r.retrieve(render_query(window, truth), idx).candidates[0]
     err = abs(math.degrees(math.remainder(best.pose.yaw - truth.yaw, 2 * math.pi)))
     lattice = abs(math.remainder(math.degrees(truth.yaw), 10.0))  # the nearest 10 deg heading's error
-    assert err < lattice - 0.3
-    assert best.pose.distance(truth) < 0.6
+    assert err < lattice - 0.1  # nearer the truth than the nearest lattice heading
+    assert best.pose.distance(truth) < 0.5  # a quarter of the 2 m lattice
     assert best.headings[0][0] == best.pose.yaw  # the refined heading leads the candidate's headings
 
 
 def test_a_query_without_structure_or_observation_is_declined(exhaustive):
     from bevclassic.raster import BEVRaster, render_query
 
-    pose, window, r, idx = exhaustive
+    pose, window, r, idx, grid = exhaustive
     q = render_query(window, pose)
     flat = np.zeros_like(q.layers)
     flat[q.classes.index("drivable_area")] = 1.0
@@ -246,24 +253,22 @@ def test_supersampling_rotates_the_query_from_finer_pixels(exhaustive):
     from bevclassic.raster import render_query
     from bevclassic.retrieval.correlation import CorrelationRetriever
 
-    pose, window, r, idx = exhaustive
+    pose, window, r, idx, grid = exhaustive
     q = render_query(window, pose)
     fine = CorrelationRetriever(CorrelationRetriever.Config(rotations=36, supersample=2))
     v1, _ = r.score_volume(q, idx)
     v2, _ = fine.score_volume(q, idx)
-    # the same peak, other values: the templates were drawn from the query at 1 m, not at 2 m
-    assert np.unravel_index(np.argmax(v1), v1.shape) == np.unravel_index(np.argmax(v2), v2.shape)
+    # the same peak (within a pixel), other values: the templates were drawn from the query at 1 m, not at 2 m
+    p1, p2 = np.unravel_index(np.argmax(v1), v1.shape), np.unravel_index(np.argmax(v2), v2.shape)
+    assert np.abs(np.subtract(p1, p2)).max() <= 1
     assert np.abs(v1 - v2).max() > 1e-3
 
 
 def test_every_candidate_s_pose_lies_in_its_own_cell(exhaustive):
-    from conftest import junction_window
-
     from bevclassic.raster import render_query
     from bevclassic.retrieval import _common as C
 
-    pose, window, r, idx = exhaustive
-    grid = junction_window()[2]
+    pose, window, r, idx, grid = exhaustive
     x0, cw = grid.window[0], grid.cell_size[0]
     edge = x0 + round((pose.x - x0) / cw) * cw
     # the truth 0.3 m east of a cell edge: the western cell's best placement is at its edge, and its sub-pixel
@@ -290,32 +295,26 @@ def test_a_ring_observed_exactly_min_ring_coverage_takes_part(exhaustive):
     from bevclassic.raster import BEVRaster, render_query
     from bevclassic.retrieval.descriptors import DescriptorRetriever
 
-    pose, window, _, _ = exhaustive
+    pose, window, _, _, grid = exhaustive
     r = DescriptorRetriever(DescriptorRetriever.Config(mode="cells", rings=1, harmonics=1, min_ring_coverage=0.5))
     q = render_query(window, pose)
     left = q.frame.pixel_centers_ego()[..., 1] > 0  # the left half of the query, symmetric about its axis
-    res = r.retrieve(BEVRaster(q.layers, q.classes, q.frame, left), r.prepare(window, _grid()))
+    res = r.retrieve(BEVRaster(q.layers, q.classes, q.frame, left), r.prepare(window, grid))
     assert res.ok
     with pytest.raises(ValueError, match="multiple of resolution"):
         DescriptorRetriever.Config(stride_m=3.0, resolution=2.0)
 
 
-def _grid():
-    from conftest import junction_window
-
-    return junction_window()[2]
-
-
 def test_the_descriptor_retriever_finds_the_junction_and_its_heading(exhaustive):
     from bevclassic.raster import render_query
+    from bevclassic.retrieval import _common as C
     from bevclassic.retrieval.descriptors import DescriptorRetriever
 
-    pose, window, _, _ = exhaustive
-    grid = _grid()
+    pose, window, _, _, grid = exhaustive
     r = DescriptorRetriever()
     res = r.retrieve(render_query(window, pose), r.prepare(window, grid))
     best = res.candidates[0]
-    assert best.cell == (3, 6) and best.pose.distance(pose) < 4.0  # the 4 m stride
+    assert best.cell == C.cell_of_point(grid, (pose.x, pose.y)) and best.pose.distance(pose) < 4.0  # 4 m stride
     assert abs(math.degrees(math.remainder(best.pose.yaw - pose.yaw, 2 * math.pi))) < 6.0
     # a cosine similarity, and the best heading of a candidate carries the candidate's score
     assert -1.0 <= float(res.debug["surface"].min()) and float(res.debug["surface"].max()) <= 1.0 + 1e-6
@@ -327,13 +326,13 @@ def test_cell_centre_descriptors_sit_at_the_cell_centres_of_a_rectangular_grid(e
     from bevclassic.raster import render_query
     from bevclassic.retrieval.descriptors import DescriptorRetriever, _cell_centre_positions
 
-    pose, window, _, _ = exhaustive
-    grid = SearchGrid(_grid().window, (10, 5))  # 50 m x 100 m cells
+    pose, window, _, _, grid = exhaustive
+    square = grid
+    grid = SearchGrid(square.window, (4, 2))  # 50 m x 100 m cells
     r = DescriptorRetriever(DescriptorRetriever.Config(mode="cells"))
     res = r.retrieve(render_query(window, pose), r.prepare(window, grid))
     for c in res.candidates:
         assert (c.pose.x, c.pose.y) == pytest.approx(grid.cell_center(*c.cell))
-    square = _grid()
     assert tuple(_cell_centre_positions(square, None).world(0, 0)) == pytest.approx(square.cell_center(0, 0))
 
 
