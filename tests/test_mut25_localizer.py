@@ -4,7 +4,6 @@ the stage results' checks; and how a preset name, file or run folder is resolved
 from __future__ import annotations
 
 import json
-import math
 from types import SimpleNamespace as NS
 
 import numpy as np
