@@ -230,3 +230,14 @@ def test_ego_pixels_and_warps_by_hand():
     assert out.tolist() == [[0.25] * 3] * 2
     b = warp_layers(np.ones((2, 3), bool), np.eye(3), (2, 3), interpolation="linear")
     assert b.dtype == np.float32
+
+
+def test_one_ransac_hypothesis_finds_the_ground_whichever_way_its_points_turn():
+    from bevclassic.lidar.ground import fit_plane_ransac
+
+    g = np.random.default_rng(4).uniform(-20, 20, (300, 2))
+    ground = np.c_[g, 0.1 * g[:, 0] + 2.0]
+    want = np.array([-0.1, 0.0, 1.0, -2.0]) / math.hypot(0.1, 1.0)
+    for seed in range(12):  # about half of the single triples drawn turn clockwise (a downward normal)
+        plane = fit_plane_ransac(ground, distance=0.1, iterations=1, rng=np.random.default_rng(seed))
+        np.testing.assert_allclose(plane, want, atol=1e-6)
