@@ -132,3 +132,17 @@ def test_the_correlation_aligner_recovers_a_sub_pixel_sub_degree_truth(scene, dx
     a = registry.create("aligner", "correlation").align(render_query(window, truth), window, grid, cand)
     assert a.ok and a.pose.distance(truth) < 0.1
     assert abs(math.degrees(math.remainder(a.pose.yaw - truth.yaw, 2 * math.pi))) < 0.15
+
+
+def test_an_ecc_step_that_lowers_the_ncc_by_more_than_max_ncc_loss_is_refused(scene, monkeypatch):
+    from bevclassic.alignment import ecc
+
+    pose, window, query = scene
+    seed = Pose2D(pose.x + 0.8, pose.y - 0.6, pose.yaw)
+    # the placement NCC 0.9 at the seed and 0.5 anywhere else: the step costs 0.4
+    monkeypatch.setattr(ecc, "ncc_at", lambda q, layers, frame, p, classes: 0.9 if p == seed else 0.5)
+    got, note = _ecc().refine(query, window, seed)
+    assert got == seed and note == "ECC lowered the NCC from 0.9000 to 0.5000"
+    got, note = _ecc(max_ncc_loss=0.4).refine(query, window, seed)
+    assert got != seed and note == "refined"
+
