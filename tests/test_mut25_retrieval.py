@@ -483,3 +483,25 @@ def test_a_place_search_records_each_place_s_best_offset_and_rescores_its_budget
     assert len(tr["pairs"]) == r.config.place_rescore_pairs
     v = place_search_verdict(tr, truth, res.best.pose)
     assert v["stage"] == "found" and v["order_rank"] < tr["places_sent"]
+
+
+def test_a_deeper_shortlist_adds_only_places_of_blocks_the_first_did_not_hold():
+    from types import SimpleNamespace as NS
+
+    from bevclassic.retrieval.place_search import PlaceSearch
+
+    def search(second):
+        places = NS(best=lambda d, n, sep, phase_weight, pool, with_distances: (np.array([0, 1, 2]),
+                                                                                   np.array([0.1, 0.2, 0.3])),
+                    blocks=lambda sep: np.array([7, 8, 7]), xy=np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
+        cfg = NS(place_rescore_pairs=1, place_second_candidates=second, place_candidates=2, place_phase_pool=4,
+                 place_separation_m=10.0, place_phase_weight=0.5)
+        return NS(config=cfg, by_coarse=["p1"], places_sent=1, order=np.array([0, 1]), shortlist_filter="first",
+                  rank=np.array([0.9, 0.5]), shortlist=np.array([0]), index=NS(places=places), descriptor="d",
+                  trace={}, _filtered=lambda deep: NS(best=np.ones((len(deep), 1))), _ranked=lambda best, d: -d,
+                  _merged_pairs=lambda parts, need: [f"{len(parts)} parts"], _rescore=lambda pairs, limit: pairs)
+    me = search(4)
+    assert PlaceSearch._deeper(me, 3) == ["2 parts"]
+    assert me.trace["second_shortlist_xy"].tolist() == [[10.0, 0.0]]  # place 2 shares place 0's block
+    me = search(2)  # no deeper than the first: the first pass's order alone
+    assert PlaceSearch._deeper(me, 3) == ["1 parts"] and "second_shortlist_xy" not in me.trace
