@@ -80,8 +80,10 @@ def _state(root: str, cfg_json: str, allow_outside: bool = False, run_id: str = 
     key = (threading.get_ident(), root, cfg_json, allow_outside, run_id)
     state = _CACHE.get(key)
     if state is None:
+        from ._malloc import keep_large_buffers
         from .evaluation import _open_state
 
+        keep_large_buffers()  # a Dask worker process runs our tasks: large buffers reused, not mapped anew
         state = _open_state(root, json.loads(cfg_json), allow_outside)
         with _CACHE_LOCK:
             for k in [k for k in _CACHE if k[1:] != key[1:]]:

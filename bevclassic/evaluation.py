@@ -219,6 +219,9 @@ def _init_worker(dataset_dir: str, config: dict, allow_outside: bool = False,
     """Pool initializer (after :func:`pool_map` tied the worker's life to the parent's): take the parent's
     limits (``limits.overrides``), then open the state."""
     os.environ.update(limits or {})  # this process is ours: its environment carries them to every reader
+    from ._malloc import keep_large_buffers
+
+    keep_large_buffers()  # and its allocator: large buffers reused, not mapped anew per query
     _init_state(dataset_dir, config, allow_outside)
 
 

@@ -37,6 +37,12 @@ def _worker(dataset: str, ids: list[str], preset: str) -> list[dict]:
     import cv2
 
     cv2.setNumThreads(1)
+    try:  # the process as the command line and eval's workers set it up, in a tree that does
+        from bevclassic._malloc import keep_large_buffers
+    except ImportError:
+        pass
+    else:
+        keep_large_buffers()
     import bevclassic.localizer as L
     from bevclassic.dataset import Dataset
     from bevclassic.presets import resolve

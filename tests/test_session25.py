@@ -184,3 +184,25 @@ def test_top_k_margin_1_aligns_every_candidate_even_at_a_margin_of_1():
         cands = [Candidate((0, 0), 0.9), Candidate((4, 4), 0.0), Candidate((8, 8), -0.1)]
         L.align_candidates(Aligner(), None, None, None, NS(margin=margin, candidates=cands), cfg)
         assert len(asked) == want, (margin_cfg, margin, asked)
+
+
+def test_the_command_line_fixes_glibc_s_malloc_thresholds_in_its_own_process_only():
+    """A fresh interpreter: importing bevclassic and localizing leaves the allocator alone; the CLI's main fixes
+    the thresholds (where glibc is), and an environment that sets them itself is respected."""
+    import os
+    import subprocess
+    import sys
+
+    import pytest
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("glibc's mallopt is Linux-only")
+    code = ("import bevclassic, bevclassic._malloc as m; a = m._set; "
+            "from bevclassic.cli import main; main(['presets', '--json']); print('RESULT', a, m._set)")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "RESULT False True" in out.stdout, out.stdout[-300:]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env=dict(env, MALLOC_MMAP_THRESHOLD_="1048576"))
+    assert "RESULT False False" in out.stdout, out.stdout[-300:]

@@ -277,6 +277,9 @@ def main(argv: list[str] | None = None) -> int:
             _json_error("no command given", 2)
         return 2
     module = importlib.import_module(args._module)
+    from .._malloc import keep_large_buffers
+
+    keep_large_buffers()  # this process is the command's: its large buffers reused, not mapped anew per query
     previous = None
     try:
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
