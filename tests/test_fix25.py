@@ -99,7 +99,9 @@ def test_cloud_of_zeros_or_byteswapped_refused(tmp_path):
 
 
 # --- finding 15: PCL padding fields '_' given twice crashed open3d -----------------------------------------
-def test_pcd_with_two_padding_fields_refused(tmp_path):
+def test_pcd_with_two_padding_fields_read_with_numpy_or_refused(tmp_path):
+    """open3d crashed on two padding fields (it corrupts its heap): a binary file is read with numpy, its values
+    as written; an ascii one is refused at its FIELDS line (session 25: it had refused every such file)."""
     xyz, inten, _ = _sweep()
     n = len(xyz)
     dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("_", "<f4"), ("intensity", "<f4"), ("__", "<f4")])
@@ -109,8 +111,15 @@ def test_pcd_with_two_padding_fields_refused(tmp_path):
     h = (f"VERSION 0.7\nFIELDS x y z _ intensity _\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
          f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
     (tmp_path / "pad2.pcd").write_bytes(h.encode() + r.tobytes())
+    cloud = read_point_cloud(tmp_path / "pad2.pcd")
+    assert np.array_equal(cloud.xyz, np.stack([r["x"], r["y"], r["z"]], 1))
+    assert np.array_equal(cloud.intensity, r["intensity"])
+    rows = "".join(f"{a} {b} {c} 0 {d} 0\n" for a, b, c, d in zip(r["x"][:5], r["y"][:5], r["z"][:5], inten[:5]))
+    h = ("VERSION 0.7\nFIELDS x y z _ intensity _\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
+         "WIDTH 5\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 5\nDATA ascii\n")
+    (tmp_path / "pad2a.pcd").write_text(h + rows)
     with pytest.raises(InputError, match="padding") as e:
-        read_point_cloud(tmp_path / "pad2.pcd")
+        read_point_cloud(tmp_path / "pad2a.pcd")
     assert (e.value.line, e.value.key) == (2, "FIELDS")
 
 

@@ -206,3 +206,35 @@ def test_the_command_line_fixes_glibc_s_malloc_thresholds_in_its_own_process_onl
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env=dict(env, MALLOC_MMAP_THRESHOLD_="1048576"))
     assert "RESULT False False" in out.stdout, out.stdout[-300:]
+
+
+def test_the_pcd_files_pcl_writes_with_two_padding_fields_read_with_their_values(tmp_path):
+    """PCL writes a PointXYZI cloud as ``FIELDS x y z _ intensity _`` (each gap a "_" of SIZE 1, COUNT its bytes):
+    read before the padding check of session 25, refused by it (review25); open3d reads it right."""
+    import numpy as np
+
+    from bevclassic.lidar.io import read_point_cloud
+
+    rng = np.random.default_rng(0)
+    n = 500
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("p1", "u1", 4), ("intensity", "<f4"), ("p2", "u1", 12)])
+    r = np.zeros(n, dt)
+    xyz = rng.uniform(-30, 30, (n, 3)).astype(np.float32)
+    r["x"], r["y"], r["z"] = xyz.T
+    r["intensity"] = rng.uniform(0, 255, n).astype(np.float32)
+    h = (f"VERSION 0.7\nFIELDS x y z _ intensity _\nSIZE 4 4 4 1 4 1\nTYPE F F F U F U\nCOUNT 1 1 1 4 1 12\n"
+         f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
+    (tmp_path / "pcl_xyzi.pcd").write_bytes(h.encode() + r.tobytes())
+    cloud = read_point_cloud(tmp_path / "pcl_xyzi.pcd")
+    assert np.array_equal(cloud.xyz, xyz) and np.array_equal(cloud.intensity, r["intensity"])
+    # and with a ring: a Velodyne PointXYZIR ("x y z _ intensity ring _")
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("p1", "u1", 4), ("intensity", "<f4"),
+                   ("ring", "<u2"), ("p2", "u1", 10)])
+    q = np.zeros(n, dt)
+    q["x"], q["y"], q["z"] = xyz.T
+    q["intensity"], q["ring"] = r["intensity"], np.arange(n) % 32
+    h = (f"VERSION 0.7\nFIELDS x y z _ intensity ring _\nSIZE 4 4 4 1 4 2 1\nTYPE F F F U F U U\n"
+         f"COUNT 1 1 1 4 1 1 10\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
+    (tmp_path / "pcl_xyzir.pcd").write_bytes(h.encode() + q.tobytes())
+    cloud = read_point_cloud(tmp_path / "pcl_xyzir.pcd")
+    assert np.array_equal(cloud.xyz, xyz) and np.array_equal(cloud.ring, np.arange(n) % 32)

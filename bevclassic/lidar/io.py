@@ -493,7 +493,9 @@ def _read_open3d(path: Path, fmt: str):
     # comes back as 2000, the rest at the origin), so the header is checked against the
     # data first; the tensor reader keeps every field (the legacy one drops intensity)
     if fmt == "pcd":
-        n = _pcd_points(path)
+        n, layout = _pcd_points(path)
+        if layout["names"].count("_") > 1:  # open3d corrupts its memory on these (a binary file: _pcd_points)
+            return _pcd_numpy(path, n, layout)
     else:
         n, layout = _ply_points(path)
         skipped = _ply_skipped(layout)
@@ -571,9 +573,10 @@ def _ascii_rows(f, first: int, path: Path, key: str):
         yield number, raw
 
 
-def _pcd_points(path: Path) -> int:
+def _pcd_points(path: Path) -> tuple[int, dict]:
     """Points of a .pcd file after checking its header against its data (ascii, binary,
-    binary_compressed); raises InputError naming the field that disagrees."""
+    binary_compressed), and its layout (``names``, ``sizes``, ``types``, ``counts``, the data's ``offset`` and
+    ``kind``); raises InputError naming the field that disagrees."""
     lines, offset = _header_lines(path, b"data")
     head: dict[str, tuple[int, list[str]]] = {}
     for number, text in lines:
@@ -615,10 +618,14 @@ def _pcd_points(path: Path) -> int:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise InputError(f"no {missing} in FIELDS {names}", file=path, line=line, key="FIELDS")
-    if names.count("_") > 1:  # open3d then writes past its buffers: a segfault or a heap corruption, no message
+    # two padding fields "_" make open3d write past its buffers (a segfault or a heap corruption, no message),
+    # also PCL's own layout (PointXYZI: "x y z _ intensity _", SIZE 1, COUNT the gap's bytes; "malloc(): unaligned
+    # tcache chunk" on 500 points): a binary file is read with numpy instead (:func:`_pcd_numpy`)
+    data_kind = (field("DATA")[1] or [""])[0].lower()
+    if names.count("_") > 1 and data_kind != "binary":
         raise InputError(f"FIELDS {names} names PCL's padding '_' {names.count('_')} times, which open3d cannot "
-                         f"read (the process dies): write the file without padding fields, or with one",
-                         file=path, line=line, key="FIELDS")
+                         f"read (the process dies) and bevclassic reads only from DATA binary: save the cloud as "
+                         f"binary (pcl_convert_pcd_ascii_binary in.pcd out.pcd 1)", file=path, line=line, key="FIELDS")
     twice = sorted({f for f in names if names.count(f) > 1 and f != "_"})  # one "_": PCL's padding, read fine
     if twice:  # open3d keeps the last of them: "x y z z" read the intensity column as z
         raise InputError(f"field(s) {twice} named twice in FIELDS {names}", file=path, line=line, key="FIELDS")
@@ -660,7 +667,31 @@ def _pcd_points(path: Path) -> int:
     if rows != n:
         raise InputError(f"the header declares {n} points ({record} bytes each), the {kind} data holds "
                          f"{got}: truncated or corrupt file", file=path, line=ln, key="POINTS")
-    return n
+    return n, {"names": names, "sizes": sizes, "types": [t.upper() for t in field("TYPE")[1]], "counts": counts,
+               "offset": offset, "kind": kind}
+
+
+_PCD_NUMPY = {("F", 4): "<f4", ("F", 8): "<f8", ("U", 1): "u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8",
+              ("I", 1): "i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8"}
+
+
+def _pcd_numpy(path: Path, n: int, layout: dict):
+    """x, y, z, intensity and ring of a binary .pcd read with numpy from its header's layout (padding fields
+    skipped), for the layouts open3d cannot read (:func:`_pcd_points`)."""
+    fields, offset = [], 0
+    for i, (name, size, typ, count) in enumerate(zip(layout["names"], layout["sizes"], layout["types"],
+                                                    layout["counts"])):
+        if name != "_":
+            fields.append((name, _PCD_NUMPY[typ, size], offset, count))
+        offset += size * count
+    dt = np.dtype({"names": [f[0] for f in fields],
+                   "formats": [f[1] if f[3] == 1 else (f[1], f[3]) for f in fields],
+                   "offsets": [f[2] for f in fields], "itemsize": offset})
+    rec = np.fromfile(path, dtype=dt, count=n, offset=layout["offset"])
+    cols = {f[0]: rec[f[0]] for f in fields if f[3] == 1}
+    inten_key, ring_key = _field(cols, _INTENSITY_FIELDS), _field(cols, _RING_FIELDS)
+    xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1).astype(np.float64)
+    return xyz, cols.get(inten_key), cols.get(ring_key), inten_key or "intensity"
 
 
 #: PCL's default VIEWPOINT (tx ty tz qw qx qy qz): the sensor at the origin of the points' frame, unrotated
