@@ -20,7 +20,7 @@ from .errors import BevError, DatasetError, InputError
 __all__ = ["load_json", "json_loads", "read_jsonl", "MAX_LINE_BYTES", "SMALL_JSON_BYTES", "not_a_file", "atomic_writer",
            "atomic_write_bytes", "atomic_write_text", "named_os_error", "is_empty_path", "check_not_empty",
            "empty_path_message", "check_out_dir", "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE",
-           "LOCK_NAMES", "lock_holder", "open_lock", "take_lock"]
+           "LOCK_NAMES", "lock_holder", "open_lock", "take_lock", "is_lock_name", "render_lock_name"]
 
 
 def _json_int(text: str) -> int | float:
@@ -299,9 +299,21 @@ OWN_FOLDER_LOCKS = {"bundle.json": ".localize.lock", "bev.json": ".bev.lock"}
 
 
 def entries_besides_locks(folder: Path) -> list[str]:
-    """The names in ``folder`` besides the commands' lock files (:data:`LOCK_NAMES`): an empty lock is
+    """The names in ``folder`` besides the commands' lock files (:func:`is_lock_name`): an empty lock is
     left by every run of a locking command, even one stopped before it wrote anything."""
-    return sorted(p.name for p in folder.iterdir() if p.name not in LOCK_NAMES)
+    return sorted(p.name for p in folder.iterdir() if not is_lock_name(p.name))
+
+
+def render_lock_name(png_name: str) -> str:
+    """The lock beside a ``map render`` output ``NAME.png`` (one per output file: two renders into one folder
+    are two outputs)."""
+    return f".{png_name}.lock"
+
+
+def is_lock_name(name: str) -> bool:
+    """Whether ``name`` is one of the commands' lock files: :data:`LOCK_NAMES`, or a render's
+    (:func:`render_lock_name`)."""
+    return name in LOCK_NAMES or (name.startswith(".") and name.lower().endswith(".png.lock") and len(name) > 10)
 
 
 def check_own_folder(path: str | Path, marker: str, what: str) -> None:

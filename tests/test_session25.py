@@ -238,3 +238,20 @@ def test_the_pcd_files_pcl_writes_with_two_padding_fields_read_with_their_values
     (tmp_path / "pcl_xyzir.pcd").write_bytes(h.encode() + q.tobytes())
     cloud = read_point_cloud(tmp_path / "pcl_xyzir.pcd")
     assert np.array_equal(cloud.xyz, xyz) and np.array_equal(cloud.ring, np.arange(n) % 32)
+
+
+def test_a_folder_holding_only_a_render_s_lock_counts_as_empty(tmp_path):
+    """map render leaves its lock (.NAME.png.lock) on purpose; with the render removed, its folder is empty to
+    the other commands, as the README says of every lock left behind (review25: synth refused it)."""
+    from test_mut24_vector import _osm_file
+
+    from bevclassic.cli import main
+
+    src = _osm_file(tmp_path, [(1, [(0, 0), (200, 0)], {"highway": "residential"})])
+    out = tmp_path / "rr"
+    assert main(["map", "render", str(src), "--out", str(out / "m.png"), "--res", "1", "--no-preview"]) == 0
+    (out / "m.png").unlink()
+    (out / "m.json").unlink()
+    assert [p.name for p in out.iterdir()] == [".m.png.lock"]
+    assert main(["synth", "--out", str(out), "--samples", "1", "--seed", "1", "--no-picture", "-q"]) == 0
+    assert (out / "dataset.json").is_file()

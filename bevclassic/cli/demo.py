@@ -52,7 +52,7 @@ def _same_synth(data: Path, *, seed: int, samples: int, level: str) -> bool:
 
 
 def run(args) -> int:
-    from .._io import LOCK_NAMES, check_out_dir, listing
+    from .._io import check_out_dir, is_lock_name, listing
 
     if args.samples < 1 or args.workers < 1:
         return failed(args, "--samples and --workers must be >= 1", 2)
@@ -67,7 +67,7 @@ def run(args) -> int:
         return failed(args, str(e), 2)
     out = check_out_dir(args.out)
     mine = [out / n for n in _DEMO_PARTS]
-    strangers = sorted(p.name for p in out.iterdir() if p not in mine and p.name not in LOCK_NAMES) \
+    strangers = sorted(p.name for p in out.iterdir() if p not in mine and not is_lock_name(p.name)) \
         if out.is_dir() else []
     if strangers:  # the demo deletes and rewrites its parts: never inside someone else's folder
         return failed(args, f"{out} holds files the demo did not write ({listing(strangers)}); "

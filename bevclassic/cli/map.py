@@ -15,7 +15,7 @@ import os
 import time
 from pathlib import Path
 
-from .._io import atomic_write_text, check_out_file, check_own_file, open_lock, take_lock
+from .._io import atomic_write_text, check_out_file, check_own_file, open_lock, render_lock_name, take_lock
 from . import failed, path
 
 #: the names of bevclassic.vector.io.READERS (a literal: --help must not import shapely)
@@ -160,7 +160,7 @@ def run(args) -> int:
     # one render of an --out at a time: two interleaved left one's sidecar beside the other's PNG (two windows
     # of one size: a base map silently misplaced); the second is refused, as a second bev or localize into a
     # folder is
-    lock = out.with_name(f".{out.name}.lock")
+    lock = out.with_name(render_lock_name(out.name))
     fd = open_lock(lock, what="a map render's lock", read=False)
     try:
         if not take_lock(fd):
