@@ -33,7 +33,9 @@ def test_osm_ways_in_tunnels_are_left_off_the_surface_map_and_counted(tmp_path):
         (3, [(0, 150), (200, 150)], {"highway": "footway", "tunnel": "yes"}),
         (4, [(0, 200), (200, 200)], {"highway": "footway", "location": "underground"}),
         (5, [(0, 250), (200, 250)], {"highway": "residential", "tunnel": "building_passage"}),
-        (6, [(0, 300), (200, 300)], {"highway": "residential", "layer": "-1"})])
+        (6, [(0, 300), (200, 300)], {"highway": "residential", "layer": "-1"}),
+        (7, [(0, 350), (200, 350)], {"highway": "footway", "indoor": "corridor"}),
+        (8, [(0, 400), (200, 400)], {"highway": "footway", "indoor": "no"})])
     vm = read_vector_map(p, "osm", projection=PROJ)
     roads = vm.area("drivable_area")
     walk = vm.area("walkway")
@@ -43,7 +45,8 @@ def test_osm_ways_in_tunnels_are_left_off_the_surface_map_and_counted(tmp_path):
 
     on_road = [roads.covers(Point(BASE[0] + 100, BASE[1] + y)) for y in ys]
     assert on_road == [True, False, True, True]
-    assert walk.is_empty
+    assert walk.covers(Point(BASE[0] + 100, BASE[1] + 400)) and not walk.intersects(Point(BASE[0] + 100, BASE[1] + 350))
+    assert walk.intersection(Point(BASE[0] + 100, BASE[1] + 150).buffer(1)).is_empty
     notes = " | ".join(vm.notes)
     assert "highway=service ways below the surface" in notes, notes
     assert "highway=footway ways below the surface" in notes, notes

@@ -30,8 +30,9 @@ Every other relation (bicycle lanes, buildings, vegetation, traffic islands, reg
 and counted in ``notes``, by type and subtype. Other linestrings (curbstones, road borders, virtual lines)
 bound lanelets and are not drawn by themselves; they are not counted.
 
-A node, way or relation id given twice is an error naming both lines (Lanelet2's loader refuses such a map
-too): the last of them was taken, a node given twice moved a road by kilometres, silently.
+A node, way or relation id given twice is an error naming both lines: the last of them was taken, and a node
+given twice moved a road by kilometres, silently (Lanelet2's own loader keeps the last node or way and the first
+relation, also without a word).
 """
 from __future__ import annotations
 

@@ -24,8 +24,9 @@ lane both ways on a two-way road, traffic on the right unless ``driving_side="le
 Below the surface
 -----------------
 The map is the ground surface a vehicle's sensors see from the street, so highway ways and areas in a
-tunnel (``tunnel=yes|culvert|flooded``, and ``location=underground``, ``indoor=yes``) are skipped and counted:
-drawn, they put road under the buildings and squares above them. ``tunnel=building_passage`` (a passage
+tunnel (``tunnel=yes|culvert|flooded``), ``location=underground`` or indoors (any ``indoor`` but ``no``: Simple
+Indoor Tagging's corridors, areas and rooms) are skipped and counted: drawn, they put road and walkway under the
+buildings and squares above them. ``tunnel=building_passage`` (a passage
 through a building at street level) and ``covered=yes`` are kept, and so is ``layer`` alone (it orders
 crossing ways, a road under a bridge is still on the surface).
 
@@ -204,12 +205,18 @@ def _readable_xml(path: Path):
     import shutil
     import tempfile
 
-    with tempfile.TemporaryDirectory(prefix="bevclassic-osm-") as tmp:
-        copy = Path(tmp) / (path.name[:-len(".bz2")] or "map.osm")
+    try:
+        tmp = tempfile.TemporaryDirectory(prefix="bevclassic-osm-")
+    except OSError:  # no writable temporary folder: read as it is
+        yield path
+        return
+    with tmp as folder:
+        copy = Path(folder) / (path.name[:-len(".bz2")] or "map.osm")
         try:
             with bz2.open(path, "rb") as f, open(copy, "wb") as out:
                 shutil.copyfileobj(f, out, 1 << 22)
         except (OSError, EOFError, ValueError):
+            copy.unlink(missing_ok=True)  # a partial copy (a full disk) goes now, not after the whole read
             copy = path
         yield copy
 
@@ -703,7 +710,7 @@ def _locate_xml_value(path: Path, message: str) -> tuple[int | None, str | None]
 def _below_surface(tags) -> bool:
     """Whether a way or area lies below the ground surface (see "Below the surface" above)."""
     return (tags.get("tunnel") in _TUNNEL or tags.get("location") == "underground"
-            or tags.get("indoor") == "yes")
+            or tags.get("indoor") not in (None, "no"))  # Simple Indoor Tagging: yes, corridor, area, room, ...
 
 
 def _area_class(tags) -> str | None:
