@@ -258,3 +258,28 @@ def test_a_folder_holding_only_a_render_s_lock_counts_as_empty(tmp_path):
     assert [p.name for p in out.iterdir()] == [".m.png.lock"]
     assert main(["synth", "--out", str(out), "--samples", "1", "--seed", "1", "--no-picture", "-q"]) == 0
     assert (out / "dataset.json").is_file()
+
+
+def test_a_lanelet2_way_without_an_id_is_named_as_such_not_as_a_repeat_of_id_none(tmp_path):
+    import pytest
+
+    from bevclassic.errors import InputError
+    from bevclassic.vector import read_vector_map
+
+    p = tmp_path / "ll.osm"
+    p.write_text("<?xml version='1.0'?>\n<osm version='0.6'>\n"
+                 "  <node id='1' lat='49.0' lon='8.4'/>\n  <node id='2' lat='49.0' lon='8.401'/>\n"
+                 "  <way><nd ref='1'/><nd ref='2'/><tag k='type' v='line_thin'/></way>\n"
+                 "  <way><nd ref='1'/><nd ref='2'/><tag k='type' v='curbstone'/></way>\n</osm>\n")
+    with pytest.raises(InputError, match="a way needs an id") as e:
+        read_vector_map(p, "lanelet2")
+    assert "None" not in str(e.value)
+
+
+def test_bev_s_lidar_format_choices_are_the_reader_s():
+    """cli/bev.py copies the reader's formats as a literal (its --help imports no reader): a format added to one
+    only would be refused by `bev --format` (review25)."""
+    from bevclassic.cli.bev import LIDAR_FORMATS as CLI
+    from bevclassic.lidar.io import LIDAR_FORMATS
+
+    assert CLI == LIDAR_FORMATS

@@ -219,6 +219,10 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                 continue
             if _deleted(el):
                 deleted += 1
+            elif el.get("id") is None and el.tag != "node":  # (a node's fields are checked below, with the line)
+                # counted as id None, the second such element read as a repeat of the first
+                raise InputError(f"a {el.tag} needs an id (the {el.tag}s of a Lanelet2 map are referred to by it)",
+                                 file=path, key=el.tag)
             elif el.get("id") in seen[el.tag]:
                 raise _given_twice(path, el.tag, el.get("id"))
             elif el.tag == "node":

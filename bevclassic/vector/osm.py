@@ -185,7 +185,8 @@ def _check_nodes_first(path: Path, xml: Path, text: bytes, seen_way: bool) -> bo
         i = _ID_ATTR.search(text, n, n + 400)
         nid = i.group(1).decode() if i else None
         raise InputError(f"node {nid} comes after a way: libosmium locates a way's nodes only from nodes before it "
-                         f"(sort the file, e.g. `osmium sort {path.name} -o sorted.osm`)", file=path,
+                         f"(sort the file, e.g. `osmium sort {path.name} -o sorted.osm` with osmium-tool, or ask "
+                         f"Overpass for `(...; >;); out body;`, which writes the nodes first)", file=path,
                          line=_line_of(xml, "node", nid) if nid else None)
     return True
 
