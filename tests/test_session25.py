@@ -283,3 +283,20 @@ def test_bev_s_lidar_format_choices_are_the_reader_s():
     from bevclassic.lidar.io import LIDAR_FORMATS
 
     assert CLI == LIDAR_FORMATS
+
+
+def test_a_lanelet2_crossing_without_subtype_between_zebra_lines_is_road_and_crossing_but_no_lane(tmp_path):
+    """A crosswalk drawn as a lanelet of no subtype bounded by zebra markings (hand-made JOSM maps) runs across the
+    carriageway: its area is road and crossing, but from-map must not put vehicles on it (review25)."""
+    from test_fix25 import _lanelet_osm
+
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    p = _lanelet_osm(tmp_path / "z.osm", {"type": "lanelet"})
+    text = p.read_text().replace("<tag k='type' v='line_thin'/>", "<tag k='type' v='zebra_marking'/>")
+    p.write_text(text)
+    m = read_lanelet2(p)
+    assert m.area("ped_crossing").area > 700 and m.area("drivable_area").area > 700
+    assert len(m.lanes) == 0
+    plain = read_lanelet2(_lanelet_osm(tmp_path / "l.osm", {"type": "lanelet"}))
+    assert len(plain.lanes) == 1

@@ -137,10 +137,13 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
             classes = []
             if sub in _VEHICLE_LANES:
                 classes.append("drivable_area")
-                c = centerline(left, right)
-                lanes.append(c)
-                if tags.get("one_way", "yes") != "yes":
-                    lanes.append(LineString(np.asarray(c.coords)[::-1]))
+                # a crossing drawn as a lanelet of no subtype between zebra lines runs across the carriageway:
+                # its area is road, but no vehicle drives along it (from-map puts and heads vehicles on lanes)
+                if not (sub is None and "zebra_marking" in bound_types):
+                    c = centerline(left, right)
+                    lanes.append(c)
+                    if tags.get("one_way", "yes") != "yes":
+                        lanes.append(LineString(np.asarray(c.coords)[::-1]))
             elif sub in _RESERVED_LANES:
                 classes.append("drivable_area")
             elif sub in ("walkway", "shared_walkway"):
