@@ -300,3 +300,28 @@ def test_a_lanelet2_crossing_without_subtype_between_zebra_lines_is_road_and_cro
     assert len(m.lanes) == 0
     plain = read_lanelet2(_lanelet_osm(tmp_path / "l.osm", {"type": "lanelet"}))
     assert len(plain.lanes) == 1
+
+
+def test_the_av2_builder_names_the_pose_file_it_read(tmp_path, monkeypatch):
+    """Without pyarrow the poses come from derived/sweep_poses.json; an error about a pose named the feather's
+    tx_m column all the same (review25)."""
+    import shutil
+
+    from conftest import real_data
+
+    import bevclassic.builders.av2 as A
+
+    log = real_data("av2-pit-7fab2350")
+    assert A.av2_poses_file(log).name == "city_SE3_egovehicle.feather"
+    monkeypatch.setattr(A, "_pyarrow_feather", lambda: None)
+    assert A.av2_poses_file(log) == log / "derived" / "sweep_poses.json"
+    assert len(A.read_av2_poses(log)) > 0
+    bare = tmp_path / "log"
+    bare.mkdir()
+    shutil.copy(log / "city_SE3_egovehicle.feather", bare)
+    import pytest
+
+    from bevclassic.errors import InputError
+
+    with pytest.raises(InputError, match="no ego poses"):
+        A.read_av2_poses(bare)

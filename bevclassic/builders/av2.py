@@ -41,34 +41,49 @@ from ..vector.av2 import read_av2_map
 from .common import BuildSummary, MapStore, check_inside
 from .nuscenes import quaternion_matrix
 
-__all__ = ["build_av2", "read_av2_poses", "av2_sweeps"]
+__all__ = ["build_av2", "read_av2_poses", "av2_poses_file", "av2_sweeps"]
+
+
+def _pyarrow_feather():
+    try:
+        import pyarrow.feather as pf
+    except ImportError:  # the av2 extra is not installed
+        return None
+    return pf
+
+
+def av2_poses_file(logdir: str | Path) -> Path:
+    """The file :func:`read_av2_poses` reads a log's poses from: ``city_SE3_egovehicle.feather`` where it exists
+    and pyarrow (the ``av2`` extra) is installed, else ``derived/sweep_poses.json`` (the feather's name where
+    neither can be read)."""
+    logdir = Path(logdir)
+    feather = logdir / "city_SE3_egovehicle.feather"
+    if feather.is_file() and _pyarrow_feather() is not None:
+        return feather
+    derived = logdir / "derived" / "sweep_poses.json"
+    return derived if derived.is_file() else feather
 
 
 def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
-    """timestamp_ns -> 4x4 city_SE3_egovehicle of a log (feather, else derived JSON)."""
+    """timestamp_ns -> 4x4 city_SE3_egovehicle of a log (feather, else derived JSON: :func:`av2_poses_file`)."""
     logdir = Path(logdir)
     feather = logdir / "city_SE3_egovehicle.feather"
     derived = logdir / "derived" / "sweep_poses.json"
-    if feather.is_file():
-        try:
-            import pyarrow.feather as pf
-        except ImportError:
-            pf = None
-        if pf is not None:
-            t = pf.read_table(feather)
-            need = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
-            missing = [c for c in need if c not in t.column_names]
-            if missing:
-                raise InputError(f"missing column(s) {missing}", file=feather, key=missing[0])
-            cols = {c: t.column(c).to_numpy() for c in need}
-            _check_pose_columns(cols, feather)
-            out = {}
-            for i, ts in enumerate(cols["timestamp_ns"]):
-                m = np.eye(4)
-                m[:3, :3] = quaternion_matrix([cols["qw"][i], cols["qx"][i], cols["qy"][i], cols["qz"][i]])
-                m[:3, 3] = [cols["tx_m"][i], cols["ty_m"][i], cols["tz_m"][i]]
-                out[int(ts)] = m
-            return out
+    if feather.is_file() and _pyarrow_feather() is not None:
+        t = _pyarrow_feather().read_table(feather)
+        need = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+        missing = [c for c in need if c not in t.column_names]
+        if missing:
+            raise InputError(f"missing column(s) {missing}", file=feather, key=missing[0])
+        cols = {c: t.column(c).to_numpy() for c in need}
+        _check_pose_columns(cols, feather)
+        out = {}
+        for i, ts in enumerate(cols["timestamp_ns"]):
+            m = np.eye(4)
+            m[:3, :3] = quaternion_matrix([cols["qw"][i], cols["qx"][i], cols["qy"][i], cols["qz"][i]])
+            m[:3, 3] = [cols["tx_m"][i], cols["ty_m"][i], cols["tz_m"][i]]
+            out[int(ts)] = m
+        return out
     if derived.is_file():
         d = load_json(derived, what="sweep poses")  # malformed, too deep, non-UTF-8: named
         try:
@@ -155,9 +170,7 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
         raise InputError("no map/log_map_archive_*.json in the log", file=logdir / "map")
     vmap = read_av2_map(maps[0])
     poses = read_av2_poses(logdir)
-    poses_file = logdir / "city_SE3_egovehicle.feather"
-    if not poses_file.is_file():
-        poses_file = logdir / "derived" / "sweep_poses.json"
+    poses_file = av2_poses_file(logdir)  # the one read: the derived JSON where pyarrow is missing
     stamps = np.array(sorted(poses), np.int64)
     sweeps = av2_sweeps(logdir)
     qframe = EgoFrame.square(query_m, resolution)
