@@ -325,3 +325,24 @@ def test_the_av2_builder_names_the_pose_file_it_read(tmp_path, monkeypatch):
 
     with pytest.raises(InputError, match="no ego poses"):
         A.read_av2_poses(bare)
+
+
+def test_a_sweep_without_ground_says_why_nothing_was_observed(tmp_path, capsys):
+    """Its BEV is blanked (fix25); the BEV's notes and `bev` say why, where it had said only "observed 0 m2"
+    (review25). The real sweep keeps no note."""
+    import numpy as np
+    from conftest import real_data
+
+    from bevclassic.cli import main
+    from bevclassic.lidar.bev import lidar_bev
+    from bevclassic.lidar.io import PointCloud
+
+    z = np.load(real_data("av2-pit-7fab2350") / "derived" / "315966265259836000.npz")
+    xyz, inten = z["xyz"], z["intensity"].astype(np.float32)
+    assert lidar_bev(PointCloud(xyz, inten)).notes == ()
+    high = xyz[:, 2] > 2.0
+    bev = lidar_bev(PointCloud(xyz[high], inten[high]))
+    assert len(bev.notes) == 1 and "no ground found" in bev.notes[0] and "m above the sensor" in bev.notes[0]
+    np.savez(tmp_path / "high.npz", xyz=xyz[high], intensity=inten[high])
+    assert main(["bev", str(tmp_path / "high.npz"), "--out", str(tmp_path / "b")]) == 0
+    assert "note      no ground found" in capsys.readouterr().out

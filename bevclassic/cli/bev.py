@@ -246,6 +246,8 @@ def run(args) -> int:
         print(f"bev       {name}: {result.n_points} points" + (f" of {sweeps} sweeps" if sweeps > 1 else "")
               + f", {cpu_s * 1000:.0f} ms CPU")
         print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
+        for note in getattr(result, "notes", ()):  # the lidar front end's: why nothing was observed
+            print(f"note      {note}")
         for c, a in summary["area_m2"].items():
             if a > 0:
                 print(f"  {c:<14} {a:8.1f} m2")

@@ -121,6 +121,8 @@ class LidarBEV:
     markings : Markings
         Paint cells and the detected line segments.
     n_points : int
+    notes : tuple of str
+        Why a cloud gave less than its points suggest (a sweep whose ground could not be found: unobserved).
     """
 
     raster: BEVRaster
@@ -130,6 +132,7 @@ class LidarBEV:
     curb: np.ndarray
     markings: Markings
     n_points: int
+    notes: tuple[str, ...] = ()
 
 
 def _cell_stats(frame: EgoFrame, cloud: PointCloud, hgt: np.ndarray, ground: GroundModel,
@@ -219,6 +222,7 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
     c = frame.pixel_centers_ego()
     acc = cnt = None
     base = None
+    notes: tuple[str, ...] = ()
     for s in range(len(poses)):
         sel = cloud.sweep == s
         if not np.any(sel):
@@ -229,6 +233,7 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
         own = PointCloud(xyz.astype(np.float32), None if cloud.intensity is None else cloud.intensity[sel],
                          None if cloud.ring is None else cloud.ring[sel], 0, None, org[None])
         out = _single_bev(own, frame, cfg, classes)
+        notes += out.notes
         M = pixel_transform(P, Pose2D.from_matrix(poses[s]), P)
         # near returns are denser and their labels more reliable: weight by range
         w = out.raster.valid / (1.0 + np.hypot(c[..., 0] - org[0], c[..., 1] - org[1]) / cfg.fusion_range_m)
@@ -250,7 +255,8 @@ def _per_sweep_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, clas
         # acc holds the deciding sweep's evidence itself: divide by 1 where observed
         cnt = np.where(cnt > 0, 1.0, 0.0).astype(np.float32)
     raster = BEVRaster((acc / np.maximum(cnt, 1e-6)).astype(np.float32), tuple(classes), frame, cnt > 0)
-    return LidarBEV(raster, base.stats, base.ground, base.obstacle, base.curb, base.markings, len(cloud))
+    return LidarBEV(raster, base.stats, base.ground, base.obstacle, base.curb, base.markings, len(cloud),
+                    tuple(dict.fromkeys(notes)))
 
 
 #: a ground this far above the sensor's origin is no ground (a lidar on a car sees the road below it; in an ego
@@ -349,8 +355,12 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     for i, c in enumerate(classes):
         if c in evidence:
             layers[i] = evidence[c]
+    notes: tuple[str, ...] = ()
     if no_ground:  # nothing of the classes is observed where the ground is unknown
         layers[:] = 0
         valid = np.zeros_like(valid)
+        height = float(ground.height_at(origins[:1, :2])[0]) - origins[0, 2]
+        notes = (f"no ground found: the lowest returns lie {height:.1f} m above the sensor (a cloud without ground "
+                 f"returns, or its z axis pointing down?), so nothing is observed",)
     raster = BEVRaster(layers, tuple(classes), frame, valid)
-    return LidarBEV(raster, stats, ground, obstacle, curb, marks, len(xyz))
+    return LidarBEV(raster, stats, ground, obstacle, curb, marks, len(xyz), notes)
