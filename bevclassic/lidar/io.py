@@ -512,14 +512,19 @@ def _read_open3d(path: Path, fmt: str):
         why = " (open3d could not parse its header: keywords in capitals, as FIELDS, POINTS, DATA?)" \
             if not len(xyz) and fmt == "pcd" else ""
         raise InputError(f"open3d read {len(xyz)} points where the header declares {n}{why}", file=path)
-    inten_key, ring_key = _field(fields, _INTENSITY_FIELDS), _field(fields, _RING_FIELDS)
     # an rgb/colors field is colour, not return intensity: it is not used
-    return xyz, fields.get(inten_key), fields.get(ring_key), inten_key or "intensity"
+    return _with_named_fields(xyz, fields)
 
 
 #: field names read as intensity / laser index (every format that names its fields), first match wins
 _INTENSITY_FIELDS = ("intensity", "reflectance", "i")
 _RING_FIELDS = ("ring", "laser_number")
+
+
+def _with_named_fields(xyz: np.ndarray, cols) -> tuple:
+    """(xyz, intensity, ring, the intensity's name) of a reader whose fields ``cols`` (name -> values) are named."""
+    inten_key, ring_key = _field(cols, _INTENSITY_FIELDS), _field(cols, _RING_FIELDS)
+    return xyz, cols.get(inten_key), cols.get(ring_key), inten_key or "intensity"
 
 
 def _field(names, wanted: tuple[str, ...]) -> str | None:
@@ -621,8 +626,9 @@ def _pcd_points(path: Path) -> tuple[int, dict]:
     # two padding fields "_" make open3d write past its buffers (a segfault or a heap corruption, no message),
     # also PCL's own layout (PointXYZI: "x y z _ intensity _", SIZE 1, COUNT the gap's bytes; "malloc(): unaligned
     # tcache chunk" on 500 points): a binary file is read with numpy instead (:func:`_pcd_numpy`)
-    data_kind = (field("DATA")[1] or [""])[0].lower()
-    if names.count("_") > 1 and data_kind != "binary":
+    data_line, data = field("DATA")
+    kind = data[0].lower() if data else ""
+    if names.count("_") > 1 and kind != "binary":
         raise InputError(f"FIELDS {names} names PCL's padding '_' {names.count('_')} times, which open3d cannot "
                          f"read (the process dies) and bevclassic reads only from DATA binary: save the cloud as "
                          f"binary (pcl_convert_pcd_ascii_binary in.pcd out.pcd 1)", file=path, line=line, key="FIELDS")
@@ -630,8 +636,6 @@ def _pcd_points(path: Path) -> tuple[int, dict]:
     if twice:  # open3d keeps the last of them: "x y z z" read the intensity column as z
         raise InputError(f"field(s) {twice} named twice in FIELDS {names}", file=path, line=line, key="FIELDS")
     _check_viewpoint(path, *field("VIEWPOINT", _IDENTITY_VIEWPOINT))
-    data_line, data = field("DATA")
-    kind = data[0].lower() if data else ""
     record = sum(s * c for s, c in zip(sizes, counts))
     size = path.stat().st_size - offset
     if kind == "ascii":
@@ -679,8 +683,7 @@ def _pcd_numpy(path: Path, n: int, layout: dict):
     """x, y, z, intensity and ring of a binary .pcd read with numpy from its header's layout (padding fields
     skipped), for the layouts open3d cannot read (:func:`_pcd_points`)."""
     fields, offset = [], 0
-    for i, (name, size, typ, count) in enumerate(zip(layout["names"], layout["sizes"], layout["types"],
-                                                    layout["counts"])):
+    for name, size, typ, count in zip(layout["names"], layout["sizes"], layout["types"], layout["counts"]):
         if name != "_":
             fields.append((name, _PCD_NUMPY[typ, size], offset, count))
         offset += size * count
@@ -689,9 +692,7 @@ def _pcd_numpy(path: Path, n: int, layout: dict):
                    "offsets": [f[2] for f in fields], "itemsize": offset})
     rec = np.fromfile(path, dtype=dt, count=n, offset=layout["offset"])
     cols = {f[0]: rec[f[0]] for f in fields if f[3] == 1}
-    inten_key, ring_key = _field(cols, _INTENSITY_FIELDS), _field(cols, _RING_FIELDS)
-    xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1).astype(np.float64)
-    return xyz, cols.get(inten_key), cols.get(ring_key), inten_key or "intensity"
+    return _with_named_fields(np.stack([cols["x"], cols["y"], cols["z"]], 1).astype(np.float64), cols)
 
 
 #: PCL's default VIEWPOINT (tx ty tz qw qx qy qz): the sensor at the origin of the points' frame, unrotated
@@ -763,9 +764,7 @@ def _ply_numpy(path: Path, layout: dict, skipped: list[tuple]):
     else:
         rec = np.fromfile(path, dtype=dt, count=n, offset=layout["offset"] + layout["bytes_before"])
         cols = {k: rec[k] for k in dt.names}
-    inten_key, ring_key = _field(cols, _INTENSITY_FIELDS), _field(cols, _RING_FIELDS)
-    xyz = np.stack([cols["x"], cols["y"], cols["z"]], 1)
-    return xyz, cols.get(inten_key), cols.get(ring_key), inten_key or "intensity"
+    return _with_named_fields(np.stack([cols["x"], cols["y"], cols["z"]], 1), cols)
 
 
 def _ply_points(path: Path) -> tuple[int, dict]:
