@@ -7,6 +7,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import socket
 import stat
 import sys
@@ -304,6 +305,10 @@ def entries_besides_locks(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if not is_lock_name(p.name))
 
 
+#: :func:`render_lock_name` of any ``NAME.png`` (the suffix in any case, as map render takes it)
+_RENDER_LOCK = re.compile(r"\..+\.png\.lock", re.IGNORECASE)
+
+
 def render_lock_name(png_name: str) -> str:
     """The lock beside a ``map render`` output ``NAME.png`` (one per output file: two renders into one folder
     are two outputs)."""
@@ -313,7 +318,7 @@ def render_lock_name(png_name: str) -> str:
 def is_lock_name(name: str) -> bool:
     """Whether ``name`` is one of the commands' lock files: :data:`LOCK_NAMES`, or a render's
     (:func:`render_lock_name`)."""
-    return name in LOCK_NAMES or (name.startswith(".") and name.lower().endswith(".png.lock") and len(name) > 10)
+    return name in LOCK_NAMES or _RENDER_LOCK.fullmatch(name) is not None
 
 
 def check_own_folder(path: str | Path, marker: str, what: str) -> None:

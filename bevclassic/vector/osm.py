@@ -146,7 +146,7 @@ def _editor_deleted(path: Path, xml: Path) -> dict[str, set[int]]:
     libosmium does not read that attribute). Streams the file ``xml`` (``path`` or its decompressed copy,
     :func:`_readable_xml`); a ``.pbf`` holds no such marks. The same pass refuses a coordinate written with an
     exponent that is out of range (:data:`_EXPONENT_COORD`), naming ``path`` and the line (a ``.pbf`` stores
-    whole numbers)."""
+    whole numbers), and a node after a way (:func:`_check_nodes_first`)."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
     opener = _xml_opener(xml)
     if opener is None:
