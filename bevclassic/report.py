@@ -197,8 +197,8 @@ def _integrity_lines(metrics: Mapping, pictures: Sequence[str] = ()) -> list[str
         lines.append(f"| {name} | {it['n_with_p']} | {number_text(it['ece'], nd=3)} | "
                      f"{number_text(it['brier'], nd=3)} | "
                      + " | ".join(cells) + f" | {it['sure_and_wrong']} |")
-    o = metrics["splits"]["overall"]["integrity"]
     overall = metrics["splits"]["overall"]
+    o = overall["integrity"]
     declined = overall["n"] - overall["n_ok"]
     if declined:  # a declined line's p_2m is 0 and it is wrong: right by the definitions, and no word on the poses
         lines += ["", f"{declined} of {overall['n']} samples have no pose (declined, or not predicted). A declined "

@@ -301,13 +301,10 @@ def cpu_per_query(datasets, configs: list[dict], *, limit: int | None) -> list[f
     return [1000.0 * t / max(n, 1) for t in total]
 
 
-#: synthetic datasets are grouped by level (the folder name's first word, e.g. ``noisy`` or ``clean48``, a clean
-#: query cut to 48 m); the others are maps
-SYNTHETIC_LEVELS = ("clean", "noisy", "hard")
-
-
 def _is_synthetic(group: str) -> bool:
-    return group.rstrip("0123456789") in SYNTHETIC_LEVELS
+    """Synthetic datasets are grouped by level (the folder name's first word, e.g. ``noisy`` or ``clean48``, a
+    clean query cut to 48 m); the others are maps."""
+    return group.rstrip("0123456789") in _common.LEVELS
 
 
 def _groups(recs: list[dict]) -> list[tuple[str, Callable[[dict], bool]]]:

@@ -69,8 +69,10 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
     logdir = Path(logdir)
     feather = logdir / "city_SE3_egovehicle.feather"
     derived = logdir / "derived" / "sweep_poses.json"
-    if feather.is_file() and _pyarrow_feather() is not None:
-        t = _pyarrow_feather().read_table(feather)
+    src = av2_poses_file(logdir)  # the one choice of the file, which the builder's errors name too
+    pf = _pyarrow_feather() if src == feather and feather.is_file() else None
+    if pf is not None:
+        t = pf.read_table(feather)
         need = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
         missing = [c for c in need if c not in t.column_names]
         if missing:
@@ -84,7 +86,7 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
             m[:3, 3] = [cols["tx_m"][i], cols["ty_m"][i], cols["tz_m"][i]]
             out[int(ts)] = m
         return out
-    if derived.is_file():
+    if src == derived:
         d = load_json(derived, what="sweep poses")  # malformed, too deep, non-UTF-8: named
         try:
             out = {int(ts): np.asarray(v["city_SE3_egovehicle"], float) for ts, v in d["sweeps"].items()}
@@ -210,8 +212,9 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
             record = {"lidar": rel, "lidar_format": fmt, "T_ego_lidar": np.eye(4).tolist()}
             for j, (hp, hrec) in enumerate(done[-history:] if history > 0 else []):
                 hrel, hvrel = w.write_query(f"{sid}_h{j}", store.query(hp, qframe), write_valid=True)
-                hist.append(HistoryFrame(hrel, pose.inverse() @ hp, hvrel))
-                sweeps_before.append(dict(hrec, rel_pose=(pose.inverse() @ hp).to_dict()))
+                rel_pose = pose.inverse() @ hp
+                hist.append(HistoryFrame(hrel, rel_pose, hvrel))
+                sweeps_before.append(dict(hrec, rel_pose=rel_pose.to_dict()))
             sensors = dict(record, lidar_history=sweeps_before) if sweeps_before else record
             w.add_sample(Sample(id=sid, map=map_rel, window=window, pose=pose, query=qrel,
                                 query_resolution_m=resolution, history=tuple(hist),

@@ -51,8 +51,7 @@ def add_arguments(p):
     add_allow_outside(p)
     p.add_argument("--out", type=path, required=True, help="output folder")
     p.add_argument("--format", default=None, choices=LIDAR_FORMATS,
-                   help="lidar format of a file: nuscenes_bin, kitti_bin, npy, npz, pcd, ply, feather "
-                        "(default: from the file name)")
+                   help=f"lidar format of a file: {', '.join(LIDAR_FORMATS)} (default: from the file name)")
     p.add_argument("--T", default=None,
                    help="sensor -> ego 4x4 matrix, as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only "
                         "that matrix (a point-cloud file input; default identity)")

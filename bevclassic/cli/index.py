@@ -168,11 +168,11 @@ def _prune(args) -> int:
 def _load_map_png(png: Path, classes):
     from ..dataset import read_georeference
     from ..errors import DatasetError
-    from ..raster import MapRaster, read_bitmask_png
+    from ..raster import MapRaster, decode_bitmask, read_bitmask_bits
 
     frame = read_georeference(png.with_suffix(".json"))  # the dataset reader's parser, its messages
-    layers = read_bitmask_png(png, len(classes))
-    if layers.shape[1:] != frame.shape:
-        raise DatasetError(f"raster is {layers.shape[2]} x {layers.shape[1]} px but its sidecar needs "
+    bits = read_bitmask_bits(png, len(classes))  # the size checked before the classes are decoded (a byte each)
+    if bits.shape != frame.shape:
+        raise DatasetError(f"raster is {bits.shape[1]} x {bits.shape[0]} px but its sidecar needs "
                            f"{frame.shape[1]} x {frame.shape[0]}", file=png)
-    return MapRaster(layers, tuple(classes), frame)
+    return MapRaster(decode_bitmask(bits, len(classes)), tuple(classes), frame)

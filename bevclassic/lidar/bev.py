@@ -272,7 +272,8 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     origins = cloud.origins if cloud.origins is not None else np.array([[*cfg.default_origin_xy, 0.0]])
     sweep = cloud.sweep if cloud.sweep is not None else np.zeros(len(xyz), np.int16)
     ground = estimate_ground(xyz, config=cfg.ground, origin_xy=tuple(origins[0, :2]))
-    no_ground = float(ground.height_at(origins[:1, :2])[0]) > origins[0, 2] + _GROUND_ABOVE_SENSOR_M
+    ground_above_sensor = float(ground.height_at(origins[:1, :2])[0]) - origins[0, 2]
+    no_ground = ground_above_sensor > _GROUND_ABOVE_SENSOR_M
     hgt = ground.height_above(xyz)
     is_ground = np.abs(hgt) < cfg.ground_tol_m
     # heights above a strongly smoothed ground: slopes gone, curb steps kept
@@ -359,8 +360,7 @@ def _single_bev(cloud: PointCloud, frame: EgoFrame, cfg: LidarBEVConfig, classes
     if no_ground:  # nothing of the classes is observed where the ground is unknown
         layers[:] = 0
         valid = np.zeros_like(valid)
-        height = float(ground.height_at(origins[:1, :2])[0]) - origins[0, 2]
-        notes = (f"no ground found: the lowest returns lie {height:.1f} m above the sensor (a cloud without ground "
-                 f"returns, or its z axis pointing down?), so nothing is observed",)
+        notes = (f"no ground found: the lowest returns lie {ground_above_sensor:.1f} m above the sensor (a cloud "
+                 f"without ground returns, or its z axis pointing down?), so nothing is observed",)
     raster = BEVRaster(layers, tuple(classes), frame, valid)
     return LidarBEV(raster, stats, ground, obstacle, curb, marks, len(xyz), notes)
