@@ -46,7 +46,7 @@ CELLS = 10
 LEVELS = ("clean", "noisy", "hard")
 
 __all__ = ["REPO", "LEVELS", "Streams", "Sample", "SearchWindow", "town", "draw_pose", "draw_window",
-           "render", "make_sample", "pool_map", "one_thread", "Column", "markdown_table", "pct", "num",
+           "render", "make_sample", "pool_map", "setup_process", "Column", "markdown_table", "pct", "num",
            "iou_counts", "command_line", "provenance", "header"]
 
 
@@ -209,16 +209,21 @@ def make_sample(town_, streams: Streams, levels: Sequence[str] = (), *, margin_m
 
 
 # --- the process pool ----------------------------------------------------------------------
-def one_thread() -> None:
-    """One core per process: OpenCV's own threads would distort ``process_time`` and fight
-    the other workers for the cores."""
+def setup_process() -> None:
+    """A benchmark's process set up as the command line sets up its own: one core (OpenCV's own threads would
+    distort ``process_time`` and fight the other workers for the cores) and glibc's malloc thresholds fixed
+    (``bevclassic._malloc``: without them a query's large buffers are mapped anew, and its CPU time depends on
+    what the process freed before)."""
     import cv2
 
     cv2.setNumThreads(1)
+    from bevclassic._malloc import keep_large_buffers
+
+    keep_large_buffers()
 
 
 def _init_pool_worker(initializer, initargs) -> None:
-    one_thread()
+    setup_process()
     if initializer is not None:
         initializer(*initargs)
 

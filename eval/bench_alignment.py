@@ -135,7 +135,7 @@ def run_task(task: dict) -> tuple[list[dict], list[dict]]:
     """
     from bevclassic.stages import Candidate
 
-    _common.one_thread()
+    _common.setup_process()
     level, aligners, conditions = task["level"], task["aligners"], task["conditions"]
     out, new_cache = [], []
     for i in task["indices"]:

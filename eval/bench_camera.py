@@ -203,7 +203,7 @@ def _init_worker(town_seed: int, fusion_options: dict, localizer_options: dict) 
     from bevclassic.presets import resolve
     from bevclassic.registry import create
 
-    _common.one_thread()  # timings are per core, and the pool owns the cores
+    _common.setup_process()  # timings are per core, and the pool owns the cores
     _, loc_cfg = resolve("fast", localizer_options)
     _W.update(town=_common.town(town_seed, size_m=500.0), seed=town_seed,
               fusion=create("segmenter", "fusion", fusion_options),

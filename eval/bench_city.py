@@ -88,9 +88,9 @@ def _one(name: str, work: Path, queries: int, fft_max_km2: float, seed_base: int
     """Everything for one map, in this process (its peak memory is the map's)."""
     import resource
 
-    from _common import one_thread
+    from _common import setup_process
 
-    one_thread()
+    setup_process()
     from bevclassic.dataset import Dataset
     from bevclassic.localizer import Localizer, load_inputs
     from bevclassic.presets import preset

@@ -379,6 +379,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cpu", nargs="*", default=None, metavar="DATASET",
                     help="also time whole queries of every config on these datasets (PATH or PATH:N)")
     args = ap.parse_args(argv)
+    _common.setup_process()
     configs = [_config(args.preset, args.sets)]
     configs += [_config(args.preset, args.sets + vs.split()) for vs in args.vs]
     if configs[0].get("frames", 1) > 1:  # the query would be the current frame alone, not eval's fused one

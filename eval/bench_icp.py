@@ -145,6 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=4, help="sweeps per sample (current + earlier)")
     ap.add_argument("--out", type=Path, default=_common.REPO / "eval" / "results" / "icp.md")
     args = ap.parse_args(argv)
+    _common.setup_process()
     args.argv = argv
     args.towns = [int(t) for t in args.towns.split(",")]
     text = table(*run(args.towns, args.per_town, args.frames), args)

@@ -116,6 +116,7 @@ def classical_scores(name: str, dataset, limit: int) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    _common.setup_process()
     if args.pipeline_only:
         return pipeline_table(args, argv)
     import torch

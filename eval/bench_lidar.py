@@ -635,6 +635,7 @@ def main(argv=None) -> int:
     ap.add_argument("--notes-only", action="store_true",
                     help="only rewrite the 'Reading the numbers' section of --out (no measurements)")
     args = ap.parse_args(argv)
+    _common.setup_process()
     if args.out is None:
         # the supplement must not replace the main table by default
         name = "lidar_64rain.md" if args.extra_64_rain else "lidar.md"

@@ -96,6 +96,7 @@ def main(argv=None) -> int:
                     help="single extra runs, e.g. accurate/noisy/nuscenes-hollandvillage, optionally on "
                     "the first N samples only: accurate/noisy/nuscenes-hollandvillage:40")
     args = ap.parse_args(argv)
+    _common.setup_process()
     args.argv = list(sys.argv[1:] if argv is None else argv)
     data = Path(args.data)
     if args.localize:

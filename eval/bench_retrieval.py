@@ -172,7 +172,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     load0 = os.getloadavg()[0]
     records: list[dict] = []
-    _common.one_thread()  # timings are per core (the pool's workers run one thread each too)
+    _common.setup_process()  # timings are per core (the pool's workers run one thread each too)
     for recs in _common.pool_map(run_job, jobs, args.workers):
         records.extend(recs)
     wall = time.time() - t0

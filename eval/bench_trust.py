@@ -202,6 +202,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(REPO / "eval" / "results" / "trust.md"))
     ap.add_argument("--skip-cost", action="store_true", help="do not measure the CPU cost of p_2m")
     args = ap.parse_args(argv)
+    _common.setup_process()
     data, work = Path(args.data), Path(args.work)
     # a map a set needs but this machine lacks stops the run before the first set, not hours into it
     from bench_realmaps import MAPS, map_path

@@ -77,9 +77,9 @@ def run_town(path: Path, n: int, variants: dict[str, dict],
     ``package``: the package each variant's code comes from (default ``bevclassic``)."""
     import importlib
 
-    from _common import one_thread
+    from _common import setup_process
 
-    one_thread()
+    setup_process()
     from bench_city import whole_map_grid
 
     package = {name: (package or {}).get(name, "bevclassic") for name in variants}

@@ -49,6 +49,9 @@ def describe_miss(sample, retrieval) -> str:
 
 
 def main(argv=None) -> int:
+    from _common import setup_process
+
+    setup_process()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("datasets", nargs="+")
     ap.add_argument("--preset", default="fast")

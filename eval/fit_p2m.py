@@ -298,6 +298,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="+", default=None, metavar="SET",
                     help="only compute (and cache) the feature tables of these sets, in this order; no fit")
     args = ap.parse_args(argv)
+    _common.setup_process()
     data, work = Path(args.data), Path(args.work)
     if args.fresh:
         for f in (work / "features").glob("*.json"):

@@ -34,9 +34,9 @@ REPORT = [(500, 2000, 20), (501, 3000, 20), (502, 5000, 20)]
 
 def _rows(work: Path, towns) -> list[dict]:
     """Each town searched as a whole with the window-fitted table: p_2m, error, search scale."""
-    from _common import one_thread
+    from _common import setup_process
 
-    one_thread()
+    setup_process()
     from bevclassic import integrity
     from bevclassic.dataset import Dataset
     from bench_city import whole_map_grid

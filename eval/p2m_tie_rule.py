@@ -26,6 +26,9 @@ NAMES = ("synth_noisy_s12", "synth_hard_s14", "holland_noisy_s1")
 
 
 def main() -> int:
+    from _common import setup_process
+
+    setup_process()
     from bevclassic.dataset import Dataset
     from bevclassic.localizer import Localizer
     from bevclassic.presets import resolve

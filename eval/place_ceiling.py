@@ -111,9 +111,9 @@ def _localizer():
 
 def run_town(path: Path, n: int, variants: dict[str, dict], near_m: float, rank_n: int) -> dict:
     """Per variant: rows (id, rank, best() s) and the places' bytes; per variant the noise sums."""
-    from _common import one_thread
+    from _common import setup_process
 
-    one_thread()
+    setup_process()
     from bevclassic.dataset import Dataset
     from bevclassic.localizer import load_inputs
     from bevclassic.retrieval import _features as F

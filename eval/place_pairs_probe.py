@@ -49,9 +49,9 @@ def _angle(a, b) -> float:
 
 
 def run_town(path: Path, n: int, options: dict, near_m: float, pair_m: float, pair_deg: float) -> list[dict]:
-    from _common import one_thread
+    from _common import setup_process
 
-    one_thread()
+    setup_process()
     from bench_city import whole_map_grid
     from bevclassic.dataset import Dataset
     from bevclassic.localizer import Localizer, load_inputs

@@ -49,6 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="runs/realmaps", help="the benchmark's --work directory")
     ap.add_argument("--samples", type=int, default=200)
     args = ap.parse_args(argv)
+    _common.setup_process()
     work = Path(args.work)
     rows = []
     for name in MAPS:

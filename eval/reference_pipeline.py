@@ -309,7 +309,7 @@ def main(argv=None) -> int:
     ap.add_argument("--predictions", type=Path, default=None,
                     help="folder for each pipeline's predictions.jsonl per dataset")
     args = ap.parse_args(argv)
-    _common.one_thread()
+    _common.setup_process()
     from bevclassic import metrics
     from bevclassic.dataset import Dataset
     from bevclassic.localizer import Localizer

@@ -191,6 +191,7 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--preset", default="fast")
     args = p.parse_args(argv)
+    _common.setup_process()
     parts = args.only or ["benches", "pipeline", "throughput"]
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

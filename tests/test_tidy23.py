@@ -217,7 +217,7 @@ def test_samples_without_a_window_are_left_out_of_the_robustness_plot_and_named_
     json.dumps(metrics)
 
 
-# --- review22a #26: the benchmarks' one thread per process through eval/_common.one_thread ------------------
+# --- review22a #26: the benchmarks' one thread per process through eval/_common.setup_process ---------------
 def test_the_eval_scripts_set_opencv_to_one_thread_through_the_one_helper():
     from pathlib import Path
 
