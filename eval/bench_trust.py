@@ -128,7 +128,7 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
     from bevclassic.evaluation import evaluate
     import numpy as np
 
-    from bevclassic.metrics import ece_if_calibrated, integrity, score_sample
+    from bevclassic.metrics import ece, ece_if_calibrated, integrity, score_sample
     from bevclassic.presets import resolve
 
     kind, level, seeds, samples, preset, frames = unpack(spec)
@@ -153,12 +153,20 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
     noise_tail = float(np.mean(noise >= m["ece"])) if len(noise) and m["ece"] is not None else None
     errs = [s.pose_error_m for s in scores]
     within = sum(1 for e in errs if e <= 2.0)
+    # each hypothesis' own p_2m against "within 2 m of the truth", and how often the pose or one of them is
+    hyp_p = [h.p_2m for s in scores for h in s.hypotheses]
+    hyp_hit = [h.pose.distance(s.truth) <= 2.0 for s in scores for h in s.hypotheses]
+    in_set = sum(1 for s in scores if s.pose_error_m <= 2.0 or any(h.pose.distance(s.truth) <= 2.0
+                                                                  for h in s.hypotheses))
     off2 = [(s.p_2m or 0.0) for s in scores if not s.pose_error_m <= 2.0]
     return {"name": name, "preset": preset, "seeds": list(seeds), "n": n, "r2": within / max(n, 1),
             "integrity": m, "max_p_off_2m": max(off2) if off2 else None,
             "ece_noise_p95": float(np.percentile(noise, 95)) if len(noise) else None, "ece_noise_tail": noise_tail,
             "off2_p_ge_0_5": sum(1 for p in off2 if p >= 0.5),
             "mean_hypotheses": sum(hyps) / max(len(hyps), 1),
+            "hyp_ece": ece(np.array(hyp_p, float), np.array(hyp_hit, float)) if hyp_p else None,
+            "hyp_mean_p": float(np.mean(hyp_p)) if hyp_p else None,
+            "hyp_hit": float(np.mean(hyp_hit)) if hyp_p else None, "in_set": in_set / max(n, 1),
             "cpu_ms": 1000 * sum(cpu) / max(len(cpu), 1), "integrity_ms": 1000 * sum(cpu_int) / max(len(cpu_int), 1)}
 
 
@@ -224,7 +232,7 @@ def main(argv=None) -> int:
         print(json.dumps({k: v for k, v in r.items() if k != "integrity"}), flush=True)
     costs = [] if args.skip_cost else [cost(data, work), cost(data, work, 20, "synthetic hard, 4 frames")]
     tables = {}
-    for fam in ("fast", "lidar"):
+    for fam in ("fast", "lidar", "fast_hypotheses", "lidar_hypotheses"):
         p = REPO / "bevclassic" / "calibration" / f"{fam}.json"
         if p.is_file():
             tables[fam] = json.loads(p.read_text())["meta"]
@@ -241,7 +249,8 @@ def main(argv=None) -> int:
               "Sure-and-wrong = p_2m >= 0.9 and more than 10 m off. ECE if calibrated: the 95th percentile of the "
               "ECEs of 2,000 replays of the set whose outcomes are drawn from its own p_2m (a calibrated p_2m on "
               "this many samples; `metrics.ece_if_calibrated`); P(noise >= ECE): the share of those replays at "
-              "or above the set's ECE (small: the miscalibration is not sampling noise).", ""]
+              "or above the set's ECE (small: the miscalibration is not sampling noise). Hypotheses: every runner-up "
+              "written, its own p_2m against its own distance to the truth (ECE over the same bins).", ""]
     pct = _common.pct
     cols = [_common.Column("set", "name"), _common.Column("preset", "preset"),
             _common.Column("seeds", lambda r: ",".join(map(str, r["seeds"]))), _common.Column("samples", "n"),
@@ -256,7 +265,11 @@ def main(argv=None) -> int:
     cols += [_common.Column("sure-and-wrong", lambda r: r["integrity"]["sure_and_wrong"]),
              _common.Column(">2 m off with p>=0.5", "off2_p_ge_0_5"),
              _common.Column("max p_2m >2 m off", "max_p_off_2m", ".3f"),
-             _common.Column("hypotheses/sample", "mean_hypotheses", ".2f")]
+             _common.Column("hypotheses/sample", "mean_hypotheses", ".2f"),
+             _common.Column("hypotheses: mean p_2m", "hyp_mean_p", ".3f"),
+             _common.Column("hypotheses: within 2 m %", "hyp_hit", pct),
+             _common.Column("hypotheses: ECE", "hyp_ece", ".3f"),
+             _common.Column("pose or a hypothesis within 2 m %", "in_set", pct)]
     lines += _common.markdown_table(cols, rows)
     lines += ["", "## Cost", ""]
     for c in costs:

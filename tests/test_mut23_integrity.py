@@ -95,6 +95,7 @@ def test_a_whole_map_search_lowers_the_hypotheses_with_their_answer(monkeypatch)
     monkeypatch.setattr(integrity, "evidence", lambda result, window: ev)
     monkeypatch.setattr(integrity, "best_pose", lambda result: Pose2D(0.0, 0.0, 0.0))
     monkeypatch.setattr(integrity, "load_area_correction", lambda config, segmenter=None: corr)
+    monkeypatch.setattr(integrity, "load_hypothesis_correction", lambda config, segmenter=None: None)
     monkeypatch.setattr(integrity, "search_scale", lambda window: 1.0)
     r = integrity.assess(_Result(), None, None)
     # the answer 0.6 -> sigmoid(logit(0.6) - 2); the hypothesis min(0.5, 0.6) scaled to the 0.45 left, then

@@ -309,7 +309,8 @@ def test_which_tables_a_configuration_reads():
     assert IT.table_segmenters(_config("fast")) == (None, "lidar")  # fast's segmenter is auto
     assert IT.table_segmenters(_config("accurate")) == (None,)
     fast = _config()
-    assert IT.table_paths(fast) == (IT.CALIBRATION_DIR / "fast.json", IT.CALIBRATION_DIR / "fast_area.json")
+    assert IT.table_paths(fast) == (IT.CALIBRATION_DIR / "fast.json", IT.CALIBRATION_DIR / "fast_area.json",
+                                    IT.CALIBRATION_DIR / "fast_hypotheses.json")
     assert IT.estimates_p_2m({}) and not IT.estimates_p_2m({"calibration": "none"})
 
 

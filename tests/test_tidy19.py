@@ -289,7 +289,7 @@ def test_one_predicate_says_whether_a_configuration_estimates_p_2m():
     assert integrity.estimates_p_2m({"calibration": "/some/table.json"})
     assert not integrity.estimates_p_2m(LocalizerConfig.from_mapping({"calibration": "none"}))
     assert not integrity.estimates_p_2m({"calibration": "none"})
-    assert integrity.table_paths(LocalizerConfig.from_mapping({"calibration": "none"})) == (None, None)
+    assert integrity.table_paths(LocalizerConfig.from_mapping({"calibration": "none"})) == (None, None, None)
 
 
 def test_metrics_json_records_the_cells_size_of_the_scored_samples(tmp_path):

@@ -47,7 +47,9 @@ whole-map tuning queries) lowers p_2m by the searched area, and changes nothing 
 Runners-up become :class:`~bevclassic.predictions.Hypothesis` entries, each scored by
 the same model on its own evidence (the answer is then its rival); the poses are
 mutually exclusive, so a tie caps the answer at 1 / (1 + ties) and the hypotheses
-share what the answer leaves (:func:`_coherent`).
+share what the answer leaves (:func:`_coherent`). The table, fitted on answers, rates a
+runner-up too likely: :class:`HypothesisCorrection` (``<family>_hypotheses.json``, written by
+``eval/fit_p2m_hypotheses.py`` on tuning hypotheses) recalibrates their p_2m.
 """
 from __future__ import annotations
 
@@ -61,15 +63,17 @@ from .features import (COARSE_RIVALS, FEATURES, HYPOTHESIS_GAP, LOCAL_RADIUS_M, 
                        local_surface)
 from .model import (MONOTONE, SLIDE_CAP_M, P2MModel, fit_model, isotonic_fit, logistic_fit, slide_cap,  # noqa: F401
                     slide_caps)
-from .tables import (CALIBRATION_DIR, WINDOW_KM2, AreaCorrection, _load, _load_area, estimates_p_2m,  # noqa: F401
-                     family_of, load_area_correction, load_model, search_scale, table_paths, table_segmenters,
+from .tables import (CALIBRATION_DIR, WINDOW_KM2, AreaCorrection, HypothesisCorrection, _load,  # noqa: F401
+                     _load_area, _load_hypotheses, estimates_p_2m, family_of, load_area_correction,
+                     load_hypothesis_correction, load_model, search_scale, table_paths, table_segmenters,
                      uncalibrated_reason)
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
            "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "table_segmenters", "load_model",
            "fit_model",
            "logistic_fit", "isotonic_fit", "best_pose", "slide_cap", "slide_caps", "CALIBRATION_DIR",
-           "AreaCorrection", "load_area_correction", "search_scale", "WINDOW_KM2"]
+           "AreaCorrection", "load_area_correction", "HypothesisCorrection", "load_hypothesis_correction",
+           "search_scale", "WINDOW_KM2"]
 
 MAX_HYPOTHESES = 4
 #: a runner-up this close to the answer's score is a tie: the evidence cannot tell them apart
@@ -124,6 +128,10 @@ def assess(result, window, config, segmenter: str | None = None):
     pose = best_pose(result)
     p_model = model.p_bounded(ev.features)
     p, hyps = _coherent(pose, p_model, [(h, model.p(f), gap) for h, _src, f, gap in ev.hypotheses])
+    recalibrate = load_hypothesis_correction(config, segmenter)
+    if recalibrate is not None:
+        # monotone: the hypotheses keep their order, and stay at most the answer
+        hyps = [replace(h, p_2m=min(recalibrate(h.p_2m), p)) for h in hyps]
     area = load_area_correction(config, segmenter)
     scale = search_scale(window) if area is not None else 0.0
     if scale > 0.0:

@@ -1,5 +1,6 @@
 """The fitted p_2m tables: which one a localizer configuration uses (by segmenter family), loading them
-(cached per file version), and the area correction of a whole-map search."""
+(cached per file version), the area correction of a whole-map search and the recalibration of the
+hypotheses' p_2m."""
 from __future__ import annotations
 
 import functools
@@ -14,7 +15,8 @@ from ..errors import ConfigError
 from .model import P2MModel
 
 __all__ = ["CALIBRATION_DIR", "WINDOW_KM2", "family_of", "table_segmenters", "uncalibrated_reason", "estimates_p_2m",
-           "table_paths", "load_model", "search_scale", "AreaCorrection", "load_area_correction"]
+           "table_paths", "load_model", "search_scale", "AreaCorrection", "load_area_correction",
+           "HypothesisCorrection", "load_hypothesis_correction"]
 
 CALIBRATION_DIR = Path(__file__).resolve().parents[1] / "calibration"
 
@@ -74,23 +76,24 @@ def estimates_p_2m(config) -> bool:
     return name != "none"
 
 
-def table_paths(config, segmenter: str | None = None) -> tuple[Path | None, Path | None]:
-    """(the p_2m table, the area correction) files a localizer configuration uses (for a BEV made by
-    ``segmenter``, see :func:`family_of`): the family's committed pair for ``auto``, the named table alone
-    (used as it is) for a path, none for ``none``."""
+def table_paths(config, segmenter: str | None = None) -> tuple[Path | None, Path | None, Path | None]:
+    """(the p_2m table, the area correction, the hypotheses' recalibration) files a localizer configuration
+    uses (for a BEV made by ``segmenter``, see :func:`family_of`): the family's committed three for ``auto``,
+    the named table alone (used as it is) for a path, none for ``none``."""
     if not estimates_p_2m(config):
-        return None, None
+        return None, None, None
     name = config.calibration
     if name == "auto":
         fam = family_of(config, segmenter)
-        return CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json"
-    return Path(name), None
+        return (CALIBRATION_DIR / f"{fam}.json", CALIBRATION_DIR / f"{fam}_area.json",
+                CALIBRATION_DIR / f"{fam}_hypotheses.json")
+    return Path(name), None, None
 
 
 def load_model(config, segmenter: str | None = None) -> P2MModel | None:
     """The table ``config.calibration`` names (None for ``none``; ``segmenter`` as in :func:`table_paths`);
     loaded once per path and file version (its modification time and size)."""
-    path, _ = table_paths(config, segmenter)
+    path = table_paths(config, segmenter)[0]
     return None if path is None else _load(str(path), _stamp(path))
 
 
@@ -142,5 +145,55 @@ def _load_area(path: str, stamp: tuple[int, int] | None = None) -> AreaCorrectio
 def load_area_correction(config, segmenter: str | None = None) -> AreaCorrection | None:
     """The family's area correction, beside its table (None for ``calibration=none`` or a
     table given by path, which is used as it is)."""
-    _, path = table_paths(config, segmenter)
+    path = table_paths(config, segmenter)[1]
     return None if path is None else _load_area(str(path), _stamp(path))
+
+
+@dataclass(frozen=True)
+class HypothesisCorrection:
+    """``p -> sigmoid(intercept + slope logit(p))``: the p_2m of a hypothesis as the table gives it, recalibrated.
+
+    The table is fitted on answers. A runner-up's evidence is the answer's with the one gap that made it a
+    runner-up swapped, so the table, read on it, rates a hypothesis three to five times too likely (tuning:
+    hypotheses at p_2m 0.2 lie within 2 m of the truth about one time in fifteen). Fitted by
+    ``eval/fit_p2m_hypotheses.py`` on tuning hypotheses; monotone, so it keeps their order."""
+
+    intercept: float
+    slope: float
+    meta: dict = field(default_factory=dict)
+
+    def __call__(self, p: float) -> float:
+        if p <= 0.0:
+            return 0.0
+        q = min(p, 1.0 - 1e-6)
+        return 1.0 / (1.0 + math.exp(-(self.intercept + self.slope * math.log(q / (1.0 - q)))))
+
+    def to_dict(self) -> dict:
+        return {"intercept": self.intercept, "slope": self.slope, "meta": self.meta}
+
+    @classmethod
+    def from_dict(cls, d: Mapping, *, where: str = "table") -> "HypothesisCorrection":
+        try:
+            intercept, slope = float(d["intercept"]), float(d["slope"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: hypotheses' recalibration needs numbers 'intercept' and 'slope' ({e})"
+                              ) from None
+        if not (math.isfinite(intercept) and math.isfinite(slope) and slope > 0.0):
+            raise ConfigError(f"{where}: hypotheses' recalibration needs a finite 'intercept' and a finite "
+                              f"positive 'slope' (monotone), got {intercept!r}, {slope!r}")
+        return cls(intercept, slope, dict(d.get("meta", {})))
+
+
+@functools.lru_cache(maxsize=8)
+def _load_hypotheses(path: str, stamp: tuple[int, int] | None = None) -> HypothesisCorrection | None:
+    p = Path(path)
+    if not p.is_file():
+        return None  # a family without a fitted recalibration: the table's p_2m as it is
+    return HypothesisCorrection.from_dict(load_config_json(p), where=str(p))
+
+
+def load_hypothesis_correction(config, segmenter: str | None = None) -> HypothesisCorrection | None:
+    """The family's recalibration of the hypotheses' p_2m, beside its table (None for ``calibration=none`` or
+    a table given by path, which is used as it is)."""
+    path = table_paths(config, segmenter)[2]
+    return None if path is None else _load_hypotheses(str(path), _stamp(path))
