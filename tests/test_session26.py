@@ -25,3 +25,89 @@ def test_setup_process_fixes_the_malloc_thresholds_and_one_opencv_thread():
     out = subprocess.run([sys.executable, "-c", code, str(EVAL)], capture_output=True, text=True, env=env,
                          check=True).stdout.split()
     assert out == ["True", "1"]
+
+
+# --- the hypotheses' p_2m recalibrated (integrity.HypothesisCorrection) ------------------------------------------
+def test_the_hypotheses_recalibration_is_a_monotone_logistic_of_the_tables_p():
+    import math
+
+    import pytest
+
+    from bevclassic.integrity import HypothesisCorrection
+
+    same = HypothesisCorrection(0.0, 1.0)
+    assert same(0.2) == pytest.approx(0.2) and same(0.0) == 0.0
+    down = HypothesisCorrection(-1.5, 0.8)
+    # by hand: logit(0.2) = -1.3863; -1.5 + 0.8 * -1.3863 = -2.6090; sigmoid = 0.0685
+    assert down(0.2) == pytest.approx(1.0 / (1.0 + math.exp(2.6090355)), abs=1e-6)
+    ps = [0.01, 0.05, 0.1, 0.2, 0.3, 0.5, 0.9, 1.0]
+    qs = [down(p) for p in ps]
+    assert qs == sorted(qs) and all(q < p for p, q in zip(ps, qs))
+
+
+def test_a_hypotheses_recalibration_without_numbers_or_not_monotone_is_refused():
+    import pytest
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.integrity import HypothesisCorrection
+
+    for bad, what in (({"intercept": 0.0}, "slope"), ({"intercept": "x", "slope": 1.0}, "intercept"),
+                      ({"intercept": 0.0, "slope": -0.5}, "monotone"), ({"intercept": float("nan"), "slope": 1.0},
+                                                                         "finite")):
+        with pytest.raises(ConfigError, match=what):
+            HypothesisCorrection.from_dict(bad, where="t.json")
+    c = HypothesisCorrection.from_dict({"intercept": -1.0, "slope": 0.9, "meta": {"n": 3}})
+    assert (c.intercept, c.slope, c.meta) == (-1.0, 0.9, {"n": 3})
+    assert HypothesisCorrection.from_dict(c.to_dict()) == c
+
+
+def test_assess_recalibrates_the_hypotheses_and_keeps_them_below_their_answer(monkeypatch):
+    """The table says 0.6 for the answer and 0.5 and 0.3 for two look-alikes (neither ties it): the hypotheses
+    are min(recalibrated p, the answer's), in their order; the answer is untouched."""
+    from dataclasses import dataclass
+
+    import pytest
+
+    from bevclassic import integrity
+    from bevclassic.geometry import Pose2D
+
+    @dataclass(frozen=True)
+    class Result:
+        p_2m: float = 0.0
+        hypotheses: tuple = ()
+
+    ps = {"a": 0.5, "b": 0.3}
+    model = type("M", (), {"p_bounded": lambda self, f: 0.6, "p": lambda self, f: ps[f["k"]]})()
+    ev = integrity.Evidence({"x": 1.0}, ((Pose2D(200.0, 0.0, 0.0), "coarse", {"k": "a"}, -0.05),
+                                         (Pose2D(0.0, 90.0, 0.0), "slide", {"k": "b"}, -0.08)), "")
+    corr = integrity.HypothesisCorrection(-1.0, 0.8)
+    monkeypatch.setattr(integrity, "load_model", lambda config, segmenter=None: model)
+    monkeypatch.setattr(integrity, "evidence", lambda result, window: ev)
+    monkeypatch.setattr(integrity, "best_pose", lambda result: Pose2D(0.0, 0.0, 0.0))
+    monkeypatch.setattr(integrity, "load_area_correction", lambda config, segmenter=None: None)
+    monkeypatch.setattr(integrity, "load_hypothesis_correction", lambda config, segmenter=None: corr)
+    r = integrity.assess(Result(), None, None)
+    assert r.p_2m == 0.6
+    # _coherent: min(0.5, 0.6) and 0.3 sum to 0.8 > the 0.45 left: both scaled by 0.45 / 0.8, then recalibrated
+    assert [h.p_2m for h in r.hypotheses] == pytest.approx([corr(0.5 * 0.45 / 0.8), corr(0.3 * 0.45 / 0.8)])
+    assert r.hypotheses[0].p_2m > r.hypotheses[1].p_2m and r.hypotheses[0].p_2m < 0.6
+    high = integrity.HypothesisCorrection(5.0, 1.0)  # one that would lift a hypothesis above its answer
+    monkeypatch.setattr(integrity, "load_hypothesis_correction", lambda config, segmenter=None: high)
+    assert [h.p_2m for h in integrity.assess(Result(), None, None).hypotheses] == [0.6, 0.6]
+
+
+def test_the_committed_recalibrations_sit_beside_their_tables_and_a_table_by_path_has_none():
+    from dataclasses import replace
+
+    from bevclassic import integrity
+    from bevclassic.localizer import LocalizerConfig
+    from bevclassic.presets import resolve
+
+    cfg = LocalizerConfig.from_mapping(resolve("fast")[1])
+    for seg, fam in ((None, "fast"), ("lidar", "lidar")):
+        corr = integrity.load_hypothesis_correction(cfg, seg)
+        assert corr is not None and corr.meta["family"] == fam and corr.meta["table"] == f"{fam}.json"
+        assert corr(0.2) < 0.2  # the table rates a runner-up too likely, on every family's tuning data
+        assert all(s["seed"] < 100 for s in corr.meta["sets"])  # tuning seeds only
+    by_path = replace(cfg, calibration=str(integrity.CALIBRATION_DIR / "fast.json"))
+    assert integrity.load_hypothesis_correction(by_path) is None
