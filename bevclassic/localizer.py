@@ -488,7 +488,7 @@ class Localizer:
         sensor_bev = self._bev_from_sensors(sample.query is not None, sample.sensors)
         inputs, history = load_inputs(dataset, sample, frames=1 if sensor_bev else self.config.frames)
         grid = dataset.grid(sample)
-        key = (sample.map, grid)
+        key = (_map_files(dataset, sample.map), tuple(dataset.classes), grid)
         prep = index_s = 0.0
 
         def build():
@@ -532,6 +532,16 @@ def _with_index_times(result: LocalizationResult, prepare_s: float, index_s: flo
     result.timings["index"] = index_s
     result.timings["total"] += prepare_s + index_s
     return result
+
+
+def _map_files(dataset, map_rel: str) -> tuple:
+    """What a dataset's map window is read from: the map's raster and sidecar, by absolute path and stat
+    signature. A window kept for the next sample is the same only when these are: another dataset naming the
+    same ``maps/town.png``, or one regenerated in place, has other files (two stats, no read)."""
+    from .mapindex import _signature
+
+    png = dataset.path(map_rel).resolve()
+    return str(png), _signature(png), _signature(png.with_suffix(".json"))
 
 
 def _map_digest(map_raster: MapRaster) -> str:

@@ -111,3 +111,36 @@ def test_the_committed_recalibrations_sit_beside_their_tables_and_a_table_by_pat
         assert all(s["seed"] < 100 for s in corr.meta["sets"])  # tuning seeds only
     by_path = replace(cfg, calibration=str(integrity.CALIBRATION_DIR / "fast.json"))
     assert integrity.load_hypothesis_correction(by_path) is None
+
+
+# --- review26 #1: a Localizer kept across datasets naming one relative map path ------------------------------------
+def test_a_localizer_kept_across_datasets_with_one_map_name_localizes_in_each_ones_map(tmp_path):
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "a", seed=7, samples=1, level="clean", town_size_m=500.0, window_m=500.0)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    png = tmp_path / "b" / "maps" / "town.png"
+    bits = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(png), np.ascontiguousarray(bits[::-1, ::-1]))  # another map of the same size and name
+    cfg = resolve("fast", {"calibration": "none"})[1]
+    a, b = Dataset(tmp_path / "a"), Dataset(tmp_path / "b")
+    kept = Localizer(cfg)
+    ra = kept.localize_sample(a, a.samples[0])
+    rb = kept.localize_sample(b, b.samples[0])
+    fresh = Localizer(cfg).localize_sample(b, b.samples[0])
+    assert ra.pose.distance(a.samples[0].pose) < 1.0
+    assert rb.pose == fresh.pose and rb.score == fresh.score
+    assert rb.pose.distance(ra.pose) > 50.0  # the turned map puts the same query elsewhere
+    # and the first dataset's map rewritten in place (a folder regenerated): read again
+    png_a = tmp_path / "a" / "maps" / "town.png"
+    shutil.copyfile(png, png_a)
+    again = kept.localize_sample(Dataset(tmp_path / "a"), a.samples[0])
+    assert again.pose == fresh.pose
