@@ -256,7 +256,7 @@ def test_a_table_with_a_bad_slide_cap_unknown_feature_or_too_few_values_is_refus
         IM.P2MModel.from_dict(dict(d, slide_cap_m=0.4))
     with pytest.raises(ConfigError, match="unknown features"):
         IM.P2MModel.from_dict(dict(d, features=["local_peak", "nonsense"]))
-    with pytest.raises(ConfigError, match="need 2 values each"):
+    with pytest.raises(ConfigError, match="mean needs 2 values"):
         IM.P2MModel.from_dict(dict(d, mean=[1.0], scale=[2.0], coef=[1.0]))
 
 

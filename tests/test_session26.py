@@ -144,3 +144,39 @@ def test_a_localizer_kept_across_datasets_with_one_map_name_localizes_in_each_on
     shutil.copyfile(png, png_a)
     again = kept.localize_sample(Dataset(tmp_path / "a"), a.samples[0])
     assert again.pose == fresh.pose
+
+
+# --- review26 #6 / #13: a malformed p_2m table is refused when it is loaded ------------------------------------------
+def test_a_p2m_table_with_numbers_that_cannot_give_a_probability_is_refused_naming_the_key():
+    import copy
+    import json
+
+    import pytest
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.integrity import CALIBRATION_DIR, P2MModel
+
+    good = json.loads((CALIBRATION_DIR / "lidar.json").read_text())  # the one with an isotonic map
+    P2MModel.from_dict(good)
+    k = len(good["features"])
+
+    def edited(path, value):
+        d = copy.deepcopy(good)
+        *head, last = path
+        node = d
+        for part in head:
+            node = node[part]
+        node[last] = value(node[last]) if callable(value) else value
+        return d
+
+    cases = [((("coef", 0),), float("nan"), "coef"), ((("scale", 1),), 0.0, "scale"),
+             ((("range", "lo"),), lambda v: v[:3], "range.lo"), ((("intercept",),), float("inf"), "intercept"),
+             ((("features",),), lambda v: v[:-1] + v[:1], "twice"),
+             ((("isotonic", "y"),), lambda v: v[:-1], "isotonic"),
+             ((("isotonic", "y", -1),), 5.0, "isotonic"), ((("isotonic", "x"),), lambda v: v[::-1], "isotonic"),
+             ((("missing", "rival_gap"),), 0.9, "missing.rival_gap")]
+    for (path,), value, what in cases:
+        d = edited(path, value)
+        with pytest.raises(ConfigError, match=what.replace(".", r"\.")):
+            P2MModel.from_dict(d, where="t.json")
+    assert k == len(good["mean"])

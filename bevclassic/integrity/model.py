@@ -114,8 +114,7 @@ class P2MModel:
             if isinstance(e, KeyError):
                 raise ConfigError(f"{where}: malformed p_2m table: no key {e.args[0]!r}") from None
             raise ConfigError(f"{where}: malformed p_2m table ({type(e).__name__}: {e})") from None
-        if not (len(m.mean) == len(m.scale) == len(m.coef) == len(feats)):
-            raise ConfigError(f"{where}: mean/scale/coef need {len(feats)} values each")
+        _check_arrays(m, d, where)
         cv = m.meta.get("cv")
         fitted = cv.get("slide_cap_m") if isinstance(cv, Mapping) else None
         if fitted is not None and fitted != m.slide_cap_m:
@@ -123,6 +122,41 @@ class P2MModel:
             raise ConfigError(f"{where}: slide_cap_m {m.slide_cap_m:g} is not the fitted "
                               f"meta.cv.slide_cap_m {fitted!r}")
         return m
+
+
+def _check_arrays(m: "P2MModel", d: Mapping, where: str) -> None:
+    """What the table's numbers must be for a p_2m in [0, 1] from every input, and for the one the fit
+    calibrated: refused at load, before a sample is localized."""
+    k = len(m.features)
+    if len(set(m.features)) != k:
+        twice = sorted({f for f in m.features if m.features.count(f) > 1})
+        raise ConfigError(f"{where}: features listed twice: {twice}")
+    named = {"mean": m.mean, "scale": m.scale, "coef": m.coef}
+    if m.lo is not None:
+        named.update({"range.lo": m.lo, "range.hi": m.hi})
+    for key, a in named.items():
+        if a.shape != (k,):
+            raise ConfigError(f"{where}: {key} needs {k} values (one per feature), got {a.size}")
+        if not np.all(np.isfinite(a)):
+            raise ConfigError(f"{where}: {key} holds a value that is not a finite number")
+    if not np.isfinite(m.intercept):
+        raise ConfigError(f"{where}: intercept must be a finite number, got {m.intercept!r}")
+    if np.any(m.scale <= 0.0):
+        raise ConfigError(f"{where}: scale must be > 0 for every feature")
+    if m.lo is not None and np.any(m.lo > m.hi):
+        raise ConfigError(f"{where}: range.lo above range.hi")
+    if m.iso_x is not None:
+        x, y = m.iso_x, m.iso_y
+        if x.ndim != 1 or x.shape != y.shape or len(x) < 2:
+            raise ConfigError(f"{where}: isotonic.x and isotonic.y need as many values, at least 2")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(np.diff(x) > 0)
+                and np.all(np.diff(y) >= 0) and y[0] >= 0.0 and y[-1] <= 1.0):
+            raise ConfigError(f"{where}: isotonic needs x strictly increasing and y non-decreasing in [0, 1]")
+    # the neutral value of a feature an alignment lacks, as the fit took it: another one here is another model
+    for f, v in (d.get("missing") or {}).items():
+        if f in MISSING and v != MISSING[f]:
+            raise ConfigError(f"{where}: missing.{f} is {v!r} but this code's neutral value is {MISSING[f]!r}; "
+                              "refit the table (eval/fit_p2m.py)")
 
 
 def logistic_fit(Z: np.ndarray, y: np.ndarray, w: np.ndarray, l2: float,
