@@ -418,7 +418,7 @@ class Localizer:
             reasons = "; ".join(f"#{a.rank} {a.alignment.reason}" for a in aligned)
             return finish(False, None, f"alignment: {reasons}", 0.0, aligned, None)
         best = aligned[chosen].alignment
-        if best.confidence < self.config.min_confidence:
+        if not best.confidence >= self.config.min_confidence:  # NaN too: an undefined confidence is no support
             return finish(False, None, f"declined: confidence {best.confidence:.3f} < min_confidence "
                                        f"{self.config.min_confidence:.3f}", best.confidence, aligned, chosen)
         return finish(True, best.pose, "", best.confidence, aligned, chosen)
@@ -579,7 +579,9 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
             al = aligner.align(query, window, grid, cand)
         except InvalidResultError as e:  # a plugin's: say whose
             raise InvalidResultError(f"aligner '{config.aligner.name}': {e}") from None
-        aligned.append(AlignedCandidate(rank, cand, al, time.perf_counter() - ta, float(al.confidence)))
+        # an undefined (NaN) confidence ranks below every number, so max() below never meets a NaN
+        conf = float(al.confidence)
+        aligned.append(AlignedCandidate(rank, cand, al, time.perf_counter() - ta, -1.0 if math.isnan(conf) else conf))
     if config.select == "ncc" and len(aligned) > 1:
         # one score for every block (only needed when there is something to compare)
         aligned = [replace(a, score=_ncc_score(query, window, a.alignment)) for a in aligned]

@@ -7,6 +7,8 @@ segment (sensors -> :class:`BEVRaster`) -> retrieve (query + map window -> ranke
 """
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -73,7 +75,8 @@ class Retrieval:
     def __post_init__(self):
         # a failed estimate is a value with a reason; an ok one has what it claims, so a consumer tests ok alone
         if self.ok and not self.candidates:
-            raise InvalidResultError("Retrieval(ok=True) needs at least one candidate; use Retrieval.failed(reason, shape)")
+            raise InvalidResultError("Retrieval(ok=True) needs at least one candidate; use Retrieval.failed(reason, "
+                                     "shape)")
         if not self.ok and not _says_why(self.reason):
             raise InvalidResultError("Retrieval(ok=False) needs a reason saying why")
 
@@ -100,8 +103,9 @@ class Alignment:
     ok : bool
     reason : str
         Empty when ok; otherwise why the estimate was declined (required).
-    confidence : float in [0, 1]
-        Higher = more likely right; compare against the aligner's documented threshold.
+    confidence : float in [0, 1], or NaN
+        Higher = more likely right; compare against the aligner's documented threshold. NaN where the
+        aligner's evidence is undefined (a NaN score surface): the localizer declines such an estimate.
     inliers : int
         Feature inliers (feature aligners) or 0.
     transform : (3, 3) ndarray or None
@@ -123,6 +127,9 @@ class Alignment:
             raise InvalidResultError("Alignment(ok=True) needs a pose; use Alignment.failed(reason)")
         if not self.ok and not _says_why(self.reason):
             raise InvalidResultError("Alignment(ok=False) needs a reason saying why")
+        c = self.confidence
+        if isinstance(c, bool) or not isinstance(c, numbers.Real) or not (math.isnan(c) or 0.0 <= c <= 1.0):
+            raise InvalidResultError(f"Alignment.confidence must be a number in [0, 1] (or NaN: undefined), got {c!r}")
 
     @classmethod
     def failed(cls, reason: str, **kw) -> "Alignment":

@@ -180,3 +180,46 @@ def test_a_p2m_table_with_numbers_that_cannot_give_a_probability_is_refused_nami
         with pytest.raises(ConfigError, match=what.replace(".", r"\.")):
             P2MModel.from_dict(d, where="t.json")
     assert k == len(good["mean"])
+
+
+# --- review26 #8: an aligner's confidence ---------------------------------------------------------------------------
+def _one_road_case():
+    from conftest import junction_window
+
+    from bevclassic.raster import render_query
+    from bevclassic.stages import SensorInput
+
+    pose, window, grid = junction_window()
+    return pose, window, grid, SensorInput({}, {}, query=render_query(window, pose))
+
+
+class _FixedAligner:
+    def __init__(self, confidence):
+        self.confidence = confidence
+
+    def align(self, query, window, grid, candidate):
+        from bevclassic.geometry import Pose2D
+        from bevclassic.stages import Alignment
+
+        return Alignment(Pose2D(300.0, 800.0, 0.0), True, "", self.confidence)
+
+
+def test_an_aligner_confidence_outside_0_1_is_refused_naming_the_aligner_and_nan_is_declined():
+    import pytest
+
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.stages import InvalidResultError
+
+    pose, window, grid, inputs = _one_road_case()
+    loc = Localizer(resolve("fast", {"min_confidence": 0.5, "calibration": "none"})[1])
+    for bad in (7.5, -0.1, float("inf"), "0.9", True):
+        loc.aligner = _FixedAligner(bad)
+        with pytest.raises(InvalidResultError, match="aligner 'correlation': Alignment.confidence"):
+            loc.localize(inputs, window, grid)
+    loc.aligner = _FixedAligner(float("nan"))  # was an ok pose whatever min_confidence said
+    r = loc.localize(inputs, window, grid)
+    assert not r.ok and r.pose is None and "declined: confidence nan" in r.reason
+    loc.aligner = _FixedAligner(0.75)
+    r = loc.localize(inputs, window, grid)
+    assert r.ok and r.confidence == 0.75
