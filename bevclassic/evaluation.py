@@ -584,7 +584,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         notes.append(text)
         note(text)
 
-    for text in _dataset_notes(ds, args.retriever):
+    index_cache = _IndexCache(ds, args.retriever)
+    for text in _dataset_notes(ds, args.retriever, index_cache):
         tell(text)
     with FolderLock(out) as lock:
         if lock.took_over_text:
@@ -629,7 +630,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
             writer.close()
         wall = time.perf_counter() - t0
         if todo:
-            for text in _unsaved_indexes(ds, [s.map for s in todo], args.retriever):
+            for text in _unsaved_indexes(index_cache, [s.map for s in todo]):
                 tell(text)
 
         preds = read_predictions(pred_path)
@@ -715,11 +716,9 @@ def _check_arguments(dataset_dir, config, *, label, workers, limit, plots, hooks
                       allow_outside)
 
 
-def _dataset_notes(ds: Dataset, retriever) -> list[str]:
+def _dataset_notes(ds: Dataset, retriever, cache: _IndexCache) -> list[str]:
     """What to tell before the run about the dataset and the retriever's map index cache: classes the retriever
     does not read, a cache that cannot be written, an index of a map cached for another config."""
-    from .mapindex import one_sample_map, samples_per_map, supports_map_index
-
     notes = []
     # a retriever that reads classes of its own (a learned model's, whatever they are called) says what it lacks
     # through its classes_problem (_preflight); the others pick layers by raster.CLASSES. Told by the stage, not
@@ -727,15 +726,10 @@ def _dataset_notes(ds: Dataset, retriever) -> list[str]:
     unread = None if reads_own_classes(retriever) else unread_classes_problem(ds.classes)
     if unread:  # said first: a run of 0 % would otherwise read as the localizer's failure
         notes.append(str(DatasetError(unread, file=ds.root / "dataset.json", key="classes")))
-    # said when a map index would be saved at all: not where every map is a crop of one sample (indexed
-    # in memory anyway, mapindex.MapIndexStore)
-    uses = samples_per_map(ds.samples)
-    saved = supports_map_index(retriever) and not all(one_sample_map(uses, m) for m in uses)
-    unusable = _unusable_index_cache(ds) if saved else ""
-    if unusable:  # the index is then built in memory by each process, on every run: said, not silent
-        notes.append(unusable)
-    elif saved:
-        notes.extend(_index_of_other_config(ds, uses, retriever))
+    if cache.unusable:  # the index is then built in memory by each process, on every run: said, not silent
+        notes.append(cache.unusable)
+    elif cache.saved:
+        notes.extend(_index_of_other_config(cache))
     return notes
 
 
@@ -913,21 +907,51 @@ def check_limits() -> None:
     max_raster_mb()
 
 
-def _index_of_other_config(ds: Dataset, uses: Mapping[str, int], retriever, max_maps: int = 20) -> list[str]:
+class _IndexCache:
+    """The map index cache as a run sees it, looked at once for the notes before the run and after it: whether
+    the run saves map indexes there (a retriever that indexes whole maps, not where every map is a crop of one
+    sample: indexed in memory anyway, mapindex.MapIndexStore), why the folder cannot be written ("" when it
+    can), and each map's index key, hashed once (a read and SHA-256 of the map's raster and sidecar)."""
+
+    def __init__(self, ds: Dataset, retriever):
+        from .mapindex import cache_dir, one_sample_map, samples_per_map, supports_map_index
+
+        self.ds, self.retriever = ds, retriever
+        self.folder = cache_dir(ds.root)
+        self.uses = samples_per_map(ds.samples)
+        self.shared = [m for m in self.uses if not one_sample_map(self.uses, m)]  # the maps whose index is saved
+        self.saved = supports_map_index(retriever) and bool(self.shared)
+        self.unusable = _unusable_index_cache(ds) if self.saved else ""
+        self._keys: dict[str, str] = {}
+
+    def shared_of(self, maps: Sequence[str], max_maps: int) -> list[str]:
+        """The first ``max_maps`` of ``maps`` (in order, each once) whose index is saved."""
+        from .mapindex import one_sample_map
+
+        return [m for m in dict.fromkeys(maps) if not one_sample_map(self.uses, m)][:max_maps]
+
+    def key(self, map_rel: str) -> str:
+        from .mapindex import index_key
+
+        if map_rel not in self._keys:
+            self._keys[map_rel] = index_key(self.ds.path(map_rel), self.ds.classes, self.retriever)
+        return self._keys[map_rel]
+
+
+def _index_of_other_config(cache: _IndexCache, max_maps: int = 20) -> list[str]:
     """A note per map (of the first ``max_maps`` a saved index serves) whose index the cache holds only for
     another retriever configuration: `bevclassic index` run with another --preset / --set was rebuilt by
     the run without a word (minutes on a city map)."""
-    from .mapindex import cache_dir, index_key, one_sample_map, other_indexes
+    from .mapindex import other_indexes
 
-    folder = cache_dir(ds.root)
-    if not folder.is_dir():
+    if not cache.folder.is_dir():
         return []
     out = []
-    for m in [m for m in uses if not one_sample_map(uses, m)][:max_maps]:
-        png = ds.path(m)
+    for m in cache.shared[:max_maps]:
+        png = cache.ds.path(m)
         if not png.is_file():
             continue
-        others = other_indexes(folder, m, png, retriever, index_key(png, ds.classes, retriever))
+        others = other_indexes(cache.folder, m, png, cache.retriever, cache.key(m))
         if others:
             out.append(f"map index of {m}: the cache holds it only for another configuration ({others[0]}"
                        f"{f'; and {len(others) - 1} more' if len(others) > 1 else ''}), so this run builds its "
@@ -935,21 +959,18 @@ def _index_of_other_config(ds: Dataset, uses: Mapping[str, int], retriever, max_
     return out
 
 
-def _unsaved_indexes(ds: Dataset, maps: Sequence[str], retriever, max_maps: int = 20) -> list[str]:
+def _unsaved_indexes(cache: _IndexCache, maps: Sequence[str], max_maps: int = 20) -> list[str]:
     """A note per map (of the first ``max_maps``) this run localized on whose index should now be in the cache
     (a map that serves several samples) but is not: its save failed (a full disk), which each process met alone
     and took in its stride (``built-unsaved``), so every run built it again without a word."""
-    from .mapindex import cache_dir, cache_file, index_key, one_sample_map, samples_per_map, supports_map_index
+    from .mapindex import cache_file
 
-    if not supports_map_index(retriever) or _unusable_index_cache(ds):  # that one was said before the run
+    if not cache.saved or cache.unusable:  # that one was said before the run
         return []
-    uses = samples_per_map(ds.samples)
-    folder = cache_dir(ds.root)
     out = []
-    for m in [m for m in dict.fromkeys(maps) if not one_sample_map(uses, m)][:max_maps]:
-        png = ds.path(m)
-        if png.is_file() and not cache_file(folder, m, index_key(png, ds.classes, retriever)).is_file():
-            out.append(f"map index of {m}: built, but not saved in {folder} (a full disk? `bevclassic index` "
+    for m in cache.shared_of(maps, max_maps):
+        if cache.ds.path(m).is_file() and not cache_file(cache.folder, m, cache.key(m)).is_file():
+            out.append(f"map index of {m}: built, but not saved in {cache.folder} (a full disk? `bevclassic index` "
                        f"says why): the next run builds it again")
     return out
 
