@@ -23,8 +23,8 @@ from ..raster import BEVRaster, MapRaster, render_query
 from ..vector.model import VectorMap
 from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
 
-__all__ = ["SHARED_MAX_PX", "MapStore", "BuildSummary", "RoadSampler", "sample_road_pose", "road_heading",
-           "poses_back_along", "check_inside", "check_drivable_area"]
+__all__ = ["SHARED_MAX_PX", "MapStore", "store_frame", "BuildSummary", "RoadSampler", "sample_road_pose",
+           "road_heading", "poses_back_along", "check_inside", "check_drivable_area"]
 
 #: Largest map (pixels per layer) that is written once and shared by all samples.
 SHARED_MAX_PX = 36_000_000
@@ -39,6 +39,19 @@ class BuildSummary:
     maps: int
     map_mode: str
     notes: list[str] = field(default_factory=list)
+
+
+def store_frame(vmap: VectorMap, resolution: float, *, window_m: float = 500.0, margin_m: float = 0.0,
+                cell_m: float | None = None) -> MapFrame:
+    """The frame of :class:`MapStore`'s map of ``vmap`` (its arguments): the map's bounds snapped outwards to
+    pixels, grown to at least ``window_m`` and, with ``cell_m``, to whole cells. Known before anything is
+    written (a builder's :class:`RoadSampler` keeps its poses inside it)."""
+    frame = map_frame_for(vmap.bounds, resolution, margin_m=margin_m, min_size_m=window_m)
+    if cell_m is None:
+        return frame
+    # cell_m is a whole number of pixels (checked by the caller), so the cell grid is on the pixel grid
+    bounds = MapFrame.snap_bounds(frame.bounds, cell_m)
+    return MapFrame(tuple(round(v, 9) for v in bounds), resolution)
 
 
 class MapStore:
@@ -66,14 +79,11 @@ class MapStore:
         if mode not in ("auto", "shared", "per-sample"):
             raise ValueError(f"mode must be auto, shared or per-sample, got {mode!r}")
         self.writer, self.vmap, self.name, self.resolution = writer, vmap, name, resolution
-        self.frame = map_frame_for(vmap.bounds, resolution, margin_m=margin_m, min_size_m=window_m)
         if cell_m is not None:
             if mode == "per-sample":
                 raise ValueError("cells over the whole map (cell_m) need one shared map, not map_mode per-sample")
             mode = "shared"
-            # cell_m is a whole number of pixels (checked by the caller), so the cell grid is on the pixel grid
-            bounds = MapFrame.snap_bounds(self.frame.bounds, cell_m)
-            self.frame = MapFrame(tuple(round(v, 9) for v in bounds), resolution)
+        self.frame = store_frame(vmap, resolution, window_m=window_m, margin_m=margin_m, cell_m=cell_m)
         h, w = self.frame.shape
         self.mode = mode if mode != "auto" else ("shared" if h * w <= SHARED_MAX_PX else "per-sample")
         self._shared: MapRaster | None = None
@@ -217,15 +227,17 @@ def _longest_chord(drivable, frame, xy, *, reach_m, step_deg) -> float:
     return float(((a + b) / 2) % math.pi)
 
 
-def check_drivable_area(vmap: VectorMap, resolution: float) -> None:
-    """Refuse a map without a drivable area to put a vehicle on, naming the map file and ``drivable_area``: none
-    at all, only lines (GeoJSON road centrelines: the draw's probabilities were 0 / 0, a numpy traceback), or less
-    than one pixel of it (a lon/lat map read as metres: its queries observed nothing, written without a word)."""
+def check_drivable_area(vmap: VectorMap, resolution: float) -> list[float]:
+    """The area (m2) of each ``drivable_area`` feature of ``vmap``, in the map's order, after refusing a map without
+    a drivable area to put a vehicle on, naming the map file and ``drivable_area``: none at all, only lines
+    (GeoJSON road centrelines: the draw's probabilities were 0 / 0, a numpy traceback), or less than one pixel of
+    it (a lon/lat map read as metres: its queries observed nothing, written without a word)."""
     feats = vmap.of_class("drivable_area")
     src = vmap.source or None
     if not feats:
         raise InputError("the map has no drivable area to put a vehicle on", file=src, key="drivable_area")
-    total = float(sum(f.geometry.area for f in feats))
+    areas = [f.geometry.area for f in feats]
+    total = float(sum(areas))
     if total == 0:
         raise InputError(f"the map's drivable area holds only lines ({feats[0].id}, ...): no area to put a vehicle "
                          f"on", file=src, key="drivable_area")
@@ -233,6 +245,7 @@ def check_drivable_area(vmap: VectorMap, resolution: float) -> None:
         raise InputError(f"the map's drivable area is {total:.3g} m2, less than one {resolution:g} m pixel: "
                          f"coordinates in another unit (longitude/latitude degrees read as metres?)", file=src,
                          key="drivable_area")
+    return areas
 
 
 class RoadSampler:
@@ -253,9 +266,8 @@ class RoadSampler:
         import shapely
 
         self.vmap = vmap
+        a = np.array(check_drivable_area(vmap, resolution))
         self.areas = [f.geometry for f in vmap.of_class("drivable_area")]
-        a = np.array([g.area for g in self.areas])
-        check_drivable_area(vmap, resolution)
         self.p = a / a.sum()
         self.tree = shapely.STRtree(self.areas)
         self.bounds = tuple(bounds) if bounds is not None else vmap.bounds

@@ -27,7 +27,7 @@ from ..geometry import QUERY_M, EgoFrame
 from ..raster import CLASSES, check_raster_size, positive_finite
 from ..synth.search_window import perturbed_window, sample_rng
 from ..vector.model import VectorMap
-from .common import BuildSummary, MapStore, RoadSampler, check_drivable_area, poses_back_along, sample_road_pose
+from .common import BuildSummary, MapStore, RoadSampler, poses_back_along, sample_road_pose, store_frame
 
 __all__ = ["build_from_map", "check_cell_m", "MAX_FRAMES"]
 
@@ -87,7 +87,9 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
         n = int(round(positive_finite(size_m, what=what) / positive_finite(resolution, what="resolution")))
         check_raster_size((n, n), layers, peak, what=f"{size_m:g} m {what} at {resolution:g} m/px",
                           file=vmap.source or None)
-    check_drivable_area(vmap, resolution)  # before anything is written
+    # refuses a map without a drivable area to put a vehicle on, before anything is written
+    sampler = RoadSampler(vmap, bounds=store_frame(vmap, resolution, window_m=window_m, cell_m=cell_m).bounds,
+                          resolution=resolution)
     out = Path(out)
     name = name or (Path(vmap.source).stem if vmap.source else "map")
     qframe = EgoFrame.square(query_m, resolution)
@@ -95,7 +97,6 @@ def build_from_map(vmap: VectorMap, out, *, samples: int, level: str = "clean", 
     with DatasetWriter(out, classes=CLASSES, overwrite=overwrite, **cells) as w:
         store = MapStore(w, vmap, name=name, resolution=resolution, window_m=window_m, mode=map_mode,
                          cell_m=cell_m)
-        sampler = RoadSampler(vmap, bounds=store.bounds, resolution=resolution)
         record = {
             "generator": "bevclassic.builders.build_from_map", "map": vmap.source, "map_frame": vmap.frame,
             "map_bounds": list(store.bounds), "map_mode": store.mode, "seed": seed, "samples": samples,
