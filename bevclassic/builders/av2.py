@@ -82,7 +82,11 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
         out = {}
         for i, ts in enumerate(cols["timestamp_ns"]):
             m = np.eye(4)
-            m[:3, :3] = quaternion_matrix([cols["qw"][i], cols["qx"][i], cols["qy"][i], cols["qz"][i]])
+            try:
+                m[:3, :3] = quaternion_matrix([cols["qw"][i], cols["qx"][i], cols["qy"][i], cols["qz"][i]])
+            except ValueError:  # its one check: no length to normalise (the values are finite numbers, above)
+                raise InputError(f"the pose of timestamp {int(ts)} has a zero quaternion: no rotation", file=feather,
+                                 key="qw") from None
             m[:3, 3] = [cols["tx_m"][i], cols["ty_m"][i], cols["tz_m"][i]]
             out[int(ts)] = m
         return out
@@ -102,8 +106,9 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
 
 
 def _check_pose_columns(cols: dict[str, np.ndarray], feather: Path) -> None:
-    """Refuse a timestamp given twice (the last pose was taken: a truth moved 100 m, silently), a pose value that is
-    not a finite number and a zero quaternion (tracebacks), naming the file, the timestamp and the column."""
+    """Refuse a timestamp given twice (the last pose was taken: a truth moved 100 m, silently) and a pose value that
+    is not a finite number (a traceback), naming the file, the timestamp and the column (a zero quaternion is
+    quaternion_matrix's to find)."""
     ts = cols["timestamp_ns"]
     uniq, counts = np.unique(ts, return_counts=True)
     if (counts > 1).any():
@@ -117,10 +122,6 @@ def _check_pose_columns(cols: dict[str, np.ndarray], feather: Path) -> None:
             i = int(np.flatnonzero(bad)[0])
             raise InputError(f"the pose of timestamp {int(ts[i])} is not a finite number ({v[i]!r})", file=feather,
                              key=c)
-    zero = np.all(np.c_[cols["qw"], cols["qx"], cols["qy"], cols["qz"]] == 0, axis=1)
-    if zero.any():
-        raise InputError(f"the pose of timestamp {int(ts[np.flatnonzero(zero)[0]])} has a zero quaternion: no rotation",
-                         file=feather, key="qw")
 
 
 def av2_sweeps(logdir: str | Path) -> list[int]:

@@ -73,7 +73,8 @@ def scenes_of_split(split: str, version: str, all_scenes: list[str]) -> list[str
 
 
 def quaternion_matrix(q) -> np.ndarray:
-    """(w, x, y, z) unit quaternion -> 3x3 rotation matrix."""
+    """(w, x, y, z) quaternion -> 3x3 rotation matrix (normalised first); a ValueError where it has no length
+    (all zeros, or so small that its squares underflow), which the builders name with their file and key."""
     w, x, y, z = (float(v) for v in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not n > 0:
@@ -92,10 +93,12 @@ def _se3(rec: dict, *, file, key) -> np.ndarray:
         if not (isinstance(v, list) and len(v) == n and all(is_finite_number(x) for x in v)):
             raise InputError(f"must be {n} finite numbers ({'[x, y, z]' if n == 3 else '[w, x, y, z]'}), got {v!r:.80}",
                              file=file, key=f"{key}.{field}")
-    if not any(rec["rotation"]):
-        raise InputError(f"is a zero quaternion {rec['rotation']!r}: no rotation", file=file, key=f"{key}.rotation")
     m = np.eye(4)
-    m[:3, :3] = quaternion_matrix(rec["rotation"])
+    try:
+        m[:3, :3] = quaternion_matrix(rec["rotation"])
+    except ValueError:  # its one check: no length to normalise (four finite numbers, above)
+        raise InputError(f"is a zero quaternion {rec['rotation']!r}: no rotation", file=file,
+                         key=f"{key}.rotation") from None
     m[:3, 3] = np.asarray(rec["translation"], float)
     return m
 
