@@ -310,13 +310,14 @@ def _tree_records(path):
 
     root = ET.parse(path).getroot()
     live = [e for e in root.iter() if e.tag in ("node", "way", "relation") and not _deleted(e)]
-    nodes = ([n.get("id") for n in live if n.tag == "node"], [float(n.get("lat")) for n in live if n.tag == "node"],
-             [float(n.get("lon")) for n in live if n.tag == "node"])
+    live_nodes = [n for n in live if n.tag == "node"]
+    nodes = ([n.get("id") for n in live_nodes], [float(n.get("lat")) for n in live_nodes],
+             [float(n.get("lon")) for n in live_nodes])
     ways = {w.get("id"): ({t.get("k"): t.get("v") for t in w.findall("tag")}, [nd.get("ref") for nd in w.findall("nd")])
             for w in live if w.tag == "way"}
-    relations = [(r.get("id"), {t.get("k"): t.get("v") for t in r.findall("tag")},
-                  [(m.get("role"), m.get("ref"), m.get("type")) for m in r.findall("member")])
-                 for r in live if r.tag == "relation"]
+    relations = {r.get("id"): ({t.get("k"): t.get("v") for t in r.findall("tag")},
+                               [(m.get("role"), m.get("ref"), m.get("type")) for m in r.findall("member")])
+                 for r in live if r.tag == "relation"}
     deleted = sum(1 for e in root.iter() if e.tag in ("node", "way", "relation") and _deleted(e))
     return nodes, ways, relations, deleted
 
@@ -330,7 +331,9 @@ def test_lanelet2_streamed_records_equal_the_whole_tree_on_the_karlsruhe_map():
 
     path = real_data("lanelet2-karlsruhe", "mapping_example.osm")
     streamed = _read_elements(path)
-    assert streamed == _tree_records(path)
+    tree = _tree_records(path)
+    assert streamed == tree
+    assert [list(streamed[k]) for k in (1, 2)] == [list(tree[k]) for k in (1, 2)]  # by id in file order, too
     assert len(streamed[0][0]) > 2000 and len(streamed[1]) > 1000 and len(streamed[2]) > 400
     vm = read_lanelet2(path)
     assert {f.cls for f in vm.features} >= {"drivable_area", "ped_crossing", "stop_line", "divider"}

@@ -120,7 +120,7 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
     def skip(what: str):
         skipped[what] = skipped.get(what, 0) + 1
 
-    for rel_id, tags, members in relations:
+    for rel_id, (tags, members) in relations.items():
         rtype, sub = tags.get("type"), tags.get("subtype")
         rid = f"relation {rel_id}"
         if rtype == "lanelet":
@@ -193,11 +193,12 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
                      repairs=tuple(repairs), notes=notes, lanes=tuple(lanes))
 
 
-#: what :func:`_read_elements` keeps of the file: (ids, lats, lons) of the nodes as text and floats, each way's
-#: (tags, node refs) by id, each relation's (id, tags, [(role, ref, type)]), in file order
+#: what :func:`_read_elements` keeps of the file, in file order: (ids, lats, lons) of the nodes as text and floats
+#: (flat lists: the least memory), each way's (tags, node refs) by id, each relation's (tags, [(role, ref, type)])
+#: by id
 _Nodes = tuple[list[str], list[float], list[float]]
 _Ways = dict[str, tuple[dict, list[str]]]
-_Relations = list[tuple[str, dict, list[tuple[str, str, str]]]]
+_Relations = dict[str, tuple[dict, list[tuple[str, str, str]]]]
 
 
 def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
@@ -209,10 +210,11 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
     """
     ids, lats, lons = [], [], []
     ways: _Ways = {}
-    relations: _Relations = []
+    relations: _Relations = {}
+    # the ids read of each element: the ways and relations are kept by id, a set tells the nodes' at once
+    held = {"node": set(), "way": ways, "relation": relations}
     deleted = 0
     root = None
-    seen: dict[str, set] = {"node": set(), "way": set(), "relation": set()}
     try:
         for event, el in ET.iterparse(path, events=("start", "end")):
             if event == "start":
@@ -226,7 +228,7 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                 # counted as id None, the second such element read as a repeat of the first
                 raise InputError(f"a {el.tag} needs an id (the {el.tag}s of a Lanelet2 map are referred to by it)",
                                  file=path, key=el.tag)
-            elif el.get("id") in seen[el.tag]:
+            elif el.get("id") in held[el.tag]:
                 raise _given_twice(path, el.tag, el.get("id"))
             elif el.tag == "node":
                 nid = el.get("id")
@@ -239,6 +241,7 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                     if field != "id" and not _is_float(v):  # "49,0034" (a decimal comma), "" or "abc"
                         raise InputError(f"{field} must be a number of degrees, got {v!r:.40}", file=path,
                                          line=_line_of(path, "node", nid), key=f"node {nid}.{field}")
+                held["node"].add(nid)
                 ids.append(nid)
                 lats.append(float(el.get("lat")))
                 lons.append(float(el.get("lon")))
@@ -246,10 +249,8 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                 ways[el.get("id")] = ({t.get("k"): t.get("v") for t in el.findall("tag")},
                                       [nd.get("ref") for nd in el.findall("nd")])
             else:
-                relations.append((el.get("id"), {t.get("k"): t.get("v") for t in el.findall("tag")},
-                                  [(m.get("role"), m.get("ref"), m.get("type")) for m in el.findall("member")]))
-            if not _deleted(el):
-                seen[el.tag].add(el.get("id"))
+                relations[el.get("id")] = ({t.get("k"): t.get("v") for t in el.findall("tag")},
+                                           [(m.get("role"), m.get("ref"), m.get("type")) for m in el.findall("member")])
             el.clear()
             if root is not None:
                 root.clear()  # the finished elements the root still lists
@@ -270,7 +271,7 @@ def _mapped_nodes(relations: _Relations, ways: _Ways) -> set[str]:
     (stop lines, dividers, zebras) that are drawn."""
     wids = {wid for wid, (tags, _) in ways.items()
             if tags.get("type") in ("stop_line", "zebra_marking", *_DIVIDER_WIDTH)}
-    for _, tags, members in relations:
+    for tags, members in relations.values():
         if tags.get("type") in ("lanelet", "multipolygon"):
             # a member with no type attribute counts as a way; one with type="" (or node, relation) does not
             wids.update(ref for _, ref, kind in members if kind is None or kind == "way")
