@@ -61,3 +61,56 @@ def test_av2_quaternion_without_length_is_named(tmp_path):
     cols["qw"][[7, 40]] = 1.0  # a unit quaternion again: read, and the same matrix as the real row's
     pf.write_feather(pa.table(cols), log / "city_SE3_egovehicle.feather")
     assert np.allclose(read_av2_poses(log)[int(cols["timestamp_ns"][7])][:3, :3], np.eye(3))
+
+
+# --- item 4: the Lanelet2 reader's ids held by its records; an element deleted in the editor is none of them -----
+@pytest.mark.parametrize("extra, element", [
+    ("  <node id='2' lat='49.01' lon='8.45'/>\n", "node 2"),
+    ("  <way id='10'>\n    <nd ref='1'/>\n    <nd ref='3'/>\n    <tag k='type' v='virtual'/>\n  </way>\n", "way 10"),
+    ("  <relation id='100'>\n    <tag k='type' v='regulatory_element'/>\n  </relation>\n", "relation 100"),
+])
+def test_lanelet2_an_id_deleted_first_then_given_again_reads(tmp_path, extra, element):
+    """The first element of an id deleted (JOSM's action='delete'), the second live: no repeat, and the live one is
+    the one read (test_fix25 has the other order)."""
+    from test_fix25 import _lanelet_osm
+
+    from bevclassic.vector.lanelet2 import _read_elements
+
+    path = _lanelet_osm(tmp_path / "dup.osm", extra=extra)
+    tag, eid = element.split()
+    text = path.read_text()
+    path.write_text(text.replace(f"<{tag} id='{eid}'", f"<{tag} id='{eid}' action='delete'", 1))
+    (ids, lats, lons), ways, relations, deleted = _read_elements(path)
+    assert deleted == 1
+    if tag == "node":
+        assert ids.count("2") == 1 and (lats[ids.index("2")], lons[ids.index("2")]) == (49.01, 8.45)
+    elif tag == "way":
+        assert ways["10"] == ({"type": "virtual"}, ["1", "3"])
+    else:  # the extra one comes first in this file, before the lanelet
+        assert relations["100"] == ({"type": "lanelet", "subtype": "road"},
+                                    [("left", "11", "way"), ("right", "10", "way")])
+
+
+# --- item 5: GeoJSON positions checked once, a position where a list of them belongs named by its own key --------
+@pytest.mark.parametrize("coords, key, got", [
+    ([[8.40, 49.0], [8.401, "49"]], "features[0].geometry.coordinates[1]", "[8.401, '49']"),
+    ([[8.40, 49.0], [8.401]], "features[0].geometry.coordinates[1]", "[8.401]"),
+    ([8.40, float("nan")], "features[0].geometry.coordinates", "[8.4, nan]"),
+    ([[[8.40, 49.0], [8.401, 49.0]], [["8.4", 49.001], [8.401, 49.001]]], "features[0].geometry.coordinates[1][0]",
+     "['8.4', 49.001]"),
+    ([[8.40, 49.0], [[8.401, True], [8.402, 49.0]]], "features[0].geometry.coordinates[1]", "[[8.401, True]"),
+])
+def test_geojson_bad_position_in_degrees_named(tmp_path, coords, key, got):
+    from bevclassic.vector.geojson import read_geojson
+
+    gtype = "MultiLineString" if isinstance(coords[0], list) and isinstance(coords[0][0], list) else "LineString"
+    feats = [{"type": "Feature", "properties": {"layer": "divider"},
+              "geometry": {"type": "LineString", "coordinates": [[8.41, 49.0], [8.412, 49.0]]}},
+             {"type": "Feature", "properties": {"layer": "divider"}, "geometry": {"type": gtype, "coordinates": coords}}]
+    feats.reverse()  # the bad one first: features[0]
+    p = tmp_path / "m.geojson"
+    p.write_text(json.dumps({"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": "EPSG:4326"}},
+                             "features": feats}))
+    with pytest.raises(InputError, match="a position must be \\[x, y\\] finite numbers, got ") as e:
+        read_geojson(p)
+    assert e.value.key == key and got in str(e.value), str(e.value)

@@ -358,11 +358,12 @@ def _nested(rows_of, name: str, projection, path):
 
     done = [0]  # positions projected so far
 
-    def positions(c, key):
+    def positions(c, key_of):
+        """The rows of the positions ``c``, each checked; ``key_of(i)`` says where the i-th is in the file."""
         for i, p in enumerate(c):
             if not isinstance(p, list) or len(p) < 2 or not all(is_finite_number(v) for v in p[:2]):
                 raise InputError(f"a position must be [x, y] finite numbers, got {p!r:.60}", file=path,
-                                 key=f"{key}[{i}]")
+                                 key=key_of(i))
         rows = np.array([p[:2] for p in c], float).reshape(-1, 2)
         out = rows_of(rows, done[0])
         done[0] += len(rows)
@@ -371,12 +372,10 @@ def _nested(rows_of, name: str, projection, path):
     def project(c, key):
         if not isinstance(c, list):  # a string recursed on its own characters: RecursionError
             raise InputError(f"expected a list of positions, got {c!r:.40}", file=path, key=key)
-        if c and not isinstance(c[0], list):  # one position where a list of them belongs
-            if len(c) < 2 or not all(is_finite_number(v) for v in c[:2]):
-                raise InputError(f"a position must be [x, y] finite numbers, got {c!r:.60}", file=path, key=key)
-            return positions([c], key)[0]
+        if c and not isinstance(c[0], list):  # one position where a list of them belongs: named by its own key
+            return positions([c], lambda i: key)[0]
         if c and c[0] and not isinstance(c[0][0], list):
-            return positions(c, key)
+            return positions(c, lambda i: f"{key}[{i}]")
         return [project(x, f"{key}[{i}]") for i, x in enumerate(c)]
     project.name = name
     project.projection = projection
