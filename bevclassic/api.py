@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ._checks import is_finite_number
 from .geometry import EgoFrame, MapFrame, four_numbers
 from .raster import CLASSES, BEVRaster, MapRaster, decode_bitmask
 
@@ -81,7 +82,8 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, 
         Ego-centred, forward-up; a stack holds values in [0, 1], a bitmask no bit above the
         classes (either is refused otherwise).
     resolution : float
-        Metres per pixel of ``query`` (default 0.5, the format's).
+        Metres per pixel of ``query`` (default 0.5, the format's); a positive finite number, named
+        ``query_resolution`` in the error as :func:`localize` takes it.
     valid : (H, W) bool array, optional
         Where the sensors observed the ground (default: everywhere). Give it when the query has
         unobserved parts: without it they count as ground seen empty, and a wrong placement can
@@ -90,6 +92,11 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, 
     A :class:`BEVRaster` carries its own resolution and validity: with one, a ``resolution``
     other than its own, or any ``valid``, is refused.
     """
+    if resolution is not None and not is_finite_number(resolution, positive=True):
+        # named as localize names it: the frame's "resolution must be ..." read as the map's, which the same call
+        # gives as resolution=
+        raise ValueError(f"query_resolution must be a positive finite number (metres per query pixel), got "
+                         f"{resolution!r}")
     if isinstance(query, BEVRaster):
         if resolution is not None and float(resolution) != query.resolution:
             raise ValueError(f"query is a BEVRaster at {query.resolution:g} m/px; query_resolution={resolution!r} "
@@ -102,7 +109,7 @@ def as_query(query: BEVRaster | np.ndarray, *, resolution: float | None = None, 
     if valid is not None and np.shape(valid) != layers.shape[1:]:  # the raster's words named no argument
         raise ValueError(f"the validity mask (query_valid) is {np.shape(valid)}, the query {layers.shape[1:]}: one "
                          "flag per query pixel (True where the ground was observed)")
-    res = 0.5 if resolution is None else resolution  # checked by the frame: float("0.5") took a string
+    res = 0.5 if resolution is None else resolution
     return BEVRaster(layers, tuple(classes), EgoFrame(layers.shape[1:], res), valid)
 
 
@@ -179,16 +186,11 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         accept_p_2m`` (0.9 by default), None (UNRATED) where p_2m is not calibrated (a
         feature-matching aligner) or not estimated (``calibration`` ``none``: p_2m None, no hypotheses).
     """
-    from ._checks import is_finite_number
     from .grid import grid_for
     from .localizer import Localizer
     from .presets import resolve
     from .stages import SensorInput
 
-    if query_resolution is not None and not is_finite_number(query_resolution, positive=True):
-        # the frame's "resolution must be ..." read as the map's, which the same call gives as resolution=
-        raise ValueError(f"query_resolution must be a positive finite number (metres per query pixel), got "
-                         f"{query_resolution!r}")
     q = as_query(query, resolution=query_resolution, valid=query_valid, classes=classes)
     m = as_map(map_raster, resolution=resolution, bounds=bounds, classes=classes)
     if localizer is None:

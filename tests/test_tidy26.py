@@ -114,3 +114,18 @@ def test_geojson_bad_position_in_degrees_named(tmp_path, coords, key, got):
     with pytest.raises(InputError, match="a position must be \\[x, y\\] finite numbers, got ") as e:
         read_geojson(p)
     assert e.value.key == key and got in str(e.value), str(e.value)
+
+
+# --- item 7: as_query checks the query's resolution (localize's query_resolution), once ---------------------------
+@pytest.mark.parametrize("value", ["0.5", True, -0.5, float("nan"), 0])
+@pytest.mark.parametrize("raster", [False, True])
+def test_as_query_refuses_a_bad_resolution_as_localize_names_it(value, raster):
+    import bevclassic as bc
+    from bevclassic.raster import BEVRaster
+
+    bits = np.zeros((200, 200), np.uint8)
+    query = bc.as_query(bits) if raster else bits
+    assert isinstance(query, BEVRaster) == raster
+    with pytest.raises(ValueError, match=r"^query_resolution must be a positive finite number \(metres per query "
+                                         r"pixel\), got " + __import__("re").escape(repr(value)) + "$"):
+        bc.as_query(query, resolution=value)
