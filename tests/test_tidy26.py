@@ -104,10 +104,9 @@ def test_geojson_bad_position_in_degrees_named(tmp_path, coords, key, got):
     from bevclassic.vector.geojson import read_geojson
 
     gtype = "MultiLineString" if isinstance(coords[0], list) and isinstance(coords[0][0], list) else "LineString"
-    feats = [{"type": "Feature", "properties": {"layer": "divider"},
-              "geometry": {"type": "LineString", "coordinates": [[8.41, 49.0], [8.412, 49.0]]}},
-             {"type": "Feature", "properties": {"layer": "divider"}, "geometry": {"type": gtype, "coordinates": coords}}]
-    feats.reverse()  # the bad one first: features[0]
+    line = {"type": "LineString", "coordinates": [[8.41, 49.0], [8.412, 49.0]]}
+    feats = [{"type": "Feature", "properties": {"layer": "divider"}, "geometry": g}
+             for g in ({"type": gtype, "coordinates": coords}, line)]  # the bad one first
     p = tmp_path / "m.geojson"
     p.write_text(json.dumps({"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": "EPSG:4326"}},
                              "features": feats}))
