@@ -85,14 +85,22 @@ class _Window:
         self.pad = int(math.ceil(pad_m / res))
         p = self.pad * res
         self.frame = MapFrame((x0 + c0 * res - p, y1 - r1 * res - p, x0 + c1 * res + p, y1 - r0 * res + p), res)
-        idx = {c: i for i, c in enumerate(window.classes)}
-        self.images = []
-        for group in GROUPS:
-            img = np.zeros((lay.shape[1] + 2 * self.pad, lay.shape[2] + 2 * self.pad, 3), np.float32)
-            for k, c in enumerate(group):
-                if c in idx:
-                    img[self.pad:self.pad + lay.shape[1], self.pad:self.pad + lay.shape[2], k] = lay[idx[c]]
-            self.images.append(img)
+        self.images = _group_images(lay, window.classes, pad=self.pad)
+
+
+def _group_images(layers: np.ndarray, classes, pad: int = 0) -> list[np.ndarray]:
+    """(C, H, W) layers of ``classes`` -> one (H + 2 pad) x (W + 2 pad) x 3 float32 image per class group
+    (``GROUPS``), ``pad`` pixels of nothing around; a class the layers lack is left empty."""
+    idx = {c: i for i, c in enumerate(classes)}
+    h, w = layers.shape[1:]
+    images = []
+    for group in GROUPS:
+        img = np.zeros((h + 2 * pad, w + 2 * pad, 3), np.float32)
+        for k, c in enumerate(group):
+            if c in idx:
+                img[pad:pad + h, pad:pad + w, k] = layers[idx[c]]
+        images.append(img)
+    return images
 
 
 class _Query:
@@ -127,18 +135,16 @@ def _template(query: _Query, yaw: float, res: float, size: int):
     m = pixel_transform(dst, Pose2D(0.0, 0.0, yaw), frame.pixel_from_ego())
     lay = warp_layers(lay, m, (size, size))
     valid = warp_layers(valid, m, (size, size)) > 0.5
-    idx = {c: i for i, c in enumerate(query.classes)}
+    mask = None  # the same for every group: made once
     out = []
-    for group in GROUPS:
-        img = np.zeros((size, size, 3), np.float32)
-        for k, c in enumerate(group):
-            if c in idx:
-                img[..., k] = lay[idx[c]] * valid
+    for img in _group_images(lay * valid, query.classes):
         seen = img[valid].max(axis=0) > 0 if valid.any() else np.zeros(3, bool)
         if not seen.any():
             out.append(None)
             continue
-        out.append((img, np.repeat(valid[..., None], 3, axis=2).astype(np.float32)))
+        if mask is None:
+            mask = np.repeat(valid[..., None], 3, axis=2).astype(np.float32)
+        out.append((img, mask))
     return out
 
 
