@@ -386,9 +386,10 @@ def check_run_folder(out: str | Path) -> None:
                          f"in place, so it would write into that file: copy it here instead", file=pred)
 
 
-def _check_config(out: Path, record: dict) -> list[str]:
+def _check_config(out: Path, record: dict) -> tuple[list[str], dict]:
     """Refuse a run folder holding another config; write ours. Returns notes (library
-    versions that changed since the folder's earlier part ran: reported, not refused)."""
+    versions that changed since the folder's earlier part ran: reported, not refused) and the record written
+    (with what it keeps of the folder's earlier one: ``earlier_versions``, ``foreign_lines``)."""
     path = out / CONFIG_FILE
     notes: list[str] = []
     if path.is_file():
@@ -425,7 +426,7 @@ def _check_config(out: Path, record: dict) -> list[str]:
         if old is not None and old.get("foreign_lines"):  # the folder's first eval's mark (evaluate)
             record = dict(record, foreign_lines=True)
     atomic_write_text(path, json.dumps(record, indent=2, allow_nan=False) + "\n")
-    return notes
+    return notes, record
 
 
 def _holds_foreign_lines(path: Path) -> bool:
@@ -438,11 +439,6 @@ def _holds_foreign_lines(path: Path) -> bool:
             if len(line) > cap or (not line.isspace() and key not in line):  # read_jsonl then names a long one
                 return True
     return False
-
-
-def _has_foreign_lines(out: Path) -> bool:
-    record = read_run_config(out)
-    return bool(record is not None and record.get("foreign_lines"))
 
 
 def _drop_lines(path: Path, ids: set[str]) -> None:
@@ -613,7 +609,8 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
             # marked in the same write as the config: a first call stopped before it read those lines (a bad
             # line, a Ctrl-C) left a config.json without the mark, and later calls scored them as this preset's
             record["foreign_lines"] = True
-        for text in _check_config(out, record):
+        said, record = _check_config(out, record)
+        for text in said:
             tell(text)
         digests = {s.id: ds.digest(s) for s in samples}
         retry = _reconcile(pred_path, ds, digests, foreign=foreign, label=label, tell=tell)
@@ -636,7 +633,7 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         preds = read_predictions(pred_path)
         files = finish_run(out, ds, preds, ids=[s.id for s in samples], label=label, config=cfg,
                            plots=plots, wall_s=wall, workers=workers, new=len(todo), call=call["id"],
-                           foreign=_has_foreign_lines(out))
+                           foreign=bool(record.get("foreign_lines")))
     metrics = json.loads((out / METRICS_FILE).read_text(encoding="utf-8"))
     errors = [preds[s.id] for s in samples if s.id in preds and is_error(preds[s.id])]
     for text in _after_run_notes(metrics, errors, len(samples), frames=cfg.get("frames", 1)):
