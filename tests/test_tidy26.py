@@ -128,3 +128,28 @@ def test_as_query_refuses_a_bad_resolution_as_localize_names_it(value, raster):
     with pytest.raises(ValueError, match=r"^query_resolution must be a positive finite number \(metres per query "
                                          r"pixel\), got " + __import__("re").escape(repr(value)) + "$"):
         bc.as_query(query, resolution=value)
+
+
+# --- while there: a sweep without a pose names the file the poses were read from --------------------------------
+def test_av2_sweep_without_a_pose_names_the_derived_poses_where_they_were_read(tmp_path, monkeypatch):
+    """Without pyarrow the poses come from derived/sweep_poses.json (av2_poses_file); a sweep it holds no pose for
+    was said to lack one in city_SE3_egovehicle.feather, a file that was not read."""
+    import os
+
+    from conftest import real_data
+
+    import bevclassic.builders.av2 as av2
+
+    src = Path(real_data("av2-pit-7fab2350"))
+    log = tmp_path / "log"
+    (log / "derived").mkdir(parents=True)
+    for name in ("map", "sensors"):
+        os.symlink(src / name, log / name)
+    os.symlink(src / "city_SE3_egovehicle.feather", log / "city_SE3_egovehicle.feather")
+    poses = json.loads((src / "derived" / "sweep_poses.json").read_text())
+    del poses["sweeps"]["315966265259836000"]  # the first sweep: its neighbour is 100 ms away
+    (log / "derived" / "sweep_poses.json").write_text(json.dumps(poses))
+    monkeypatch.setattr(av2, "_pyarrow_feather", lambda: None)  # the av2 extra not installed
+    with pytest.raises(InputError, match="no ego pose within 50 ms of sweep 315966265259836000") as e:
+        av2.build_av2(log, tmp_path / "ds")
+    assert e.value.file == str(log / "derived" / "sweep_poses.json") and e.value.key == "sweeps"

@@ -24,8 +24,6 @@ errors naming the pose file, the timestamp and the column.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 from typing import Callable
 
@@ -38,7 +36,7 @@ from ..geometry import QUERY_M, EgoFrame, Pose2D
 from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.av2 import read_av2_map
-from .common import BuildSummary, MapStore, check_inside
+from .common import BuildSummary, MapStore, check_inside, link_sensor
 from .nuscenes import quaternion_matrix
 
 __all__ = ["build_av2", "read_av2_poses", "av2_poses_file", "av2_sweeps"]
@@ -140,13 +138,15 @@ def av2_sweeps(logdir: str | Path) -> list[int]:
     return sorted(ts)
 
 
-def _pose_at(poses: dict[int, np.ndarray], stamps: np.ndarray, ts: int, max_gap: int, file) -> np.ndarray:
+def _pose_at(poses: dict[int, np.ndarray], stamps: np.ndarray, ts: int, max_gap: int, file: Path) -> np.ndarray:
+    """The pose of sweep ``ts``: its own, else the nearest within ``max_gap`` ns; else an error naming ``file``,
+    the file the poses were read from (:func:`av2_poses_file`), and its timestamps' key."""
     if ts in poses:
         return poses[ts]
     i = int(np.argmin(np.abs(stamps - ts)))
     if abs(int(stamps[i]) - ts) > max_gap:
         raise InputError(f"no ego pose within {max_gap / 1e6:.0f} ms of sweep {ts}", file=file,
-                         key="timestamp_ns")
+                         key="timestamp_ns" if file.suffix == ".feather" else "sweeps")
     return poses[int(stamps[i])]
 
 
@@ -187,7 +187,7 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
             "max_offset_m": max_offset_m, "query_m": query_m, "history": history}, indent=2) + "\n")
         done: list[tuple[Pose2D, dict]] = []  # the sweeps written so far: pose, sensors record
         for i, ts in enumerate(sweeps):
-            T = _pose_at(poses, stamps, ts, max_pose_gap_ns, logdir / "city_SE3_egovehicle.feather")
+            T = _pose_at(poses, stamps, ts, max_pose_gap_ns, poses_file)
             pose = Pose2D.from_matrix(T)
             sid = f"{log}_{ts}"
             check_inside(pose, store.bounds, f"sweep {ts}: the ego pose", file=poses_file,
@@ -201,13 +201,7 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
             else:
                 src, fmt = logdir / "derived" / f"{ts}.npz", "npz"
             rel = f"sensors/{log}/{src.name}"
-            if not src.is_file():
-                raise InputError("sweep file not found", file=src)
-            dst = out / rel
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            if dst.exists() or dst.is_symlink():
-                dst.unlink()
-            shutil.copyfile(src, dst) if copy_sensors else os.symlink(os.path.abspath(src), dst)
+            link_sensor(src, out / rel, copy_sensors, what="sweep file")
             qrel, qvrel = w.write_query(sid, store.query(pose, qframe), write_valid=True)
             hist, sweeps_before = [], []
             record = {"lidar": rel, "lidar_format": fmt, "T_ego_lidar": np.eye(4).tolist()}

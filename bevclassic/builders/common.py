@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from ..vector.model import VectorMap
 from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
 
 __all__ = ["SHARED_MAX_PX", "MapStore", "store_frame", "BuildSummary", "RoadSampler", "sample_road_pose",
-           "road_heading", "poses_back_along", "check_inside", "check_drivable_area"]
+           "road_heading", "poses_back_along", "check_inside", "check_drivable_area", "link_sensor"]
 
 #: Largest map (pixels per layer) that is written once and shared by all samples.
 SHARED_MAX_PX = 36_000_000
@@ -156,6 +158,20 @@ def check_inside(pose: Pose2D, bounds, what: str, *, file, key: str, hint: str) 
         raise InputError(f"{what} ({pose.x:.1f}, {pose.y:.1f}) lies {off:.3g} m outside the map's extent "
                          f"[{x0:.1f}, {y0:.1f}, {x1:.1f}, {y1:.1f}]: poses in millimetres, or {hint}",
                          file=file, key=key)
+
+
+def link_sensor(src: Path, dst: Path, copy: bool, *, what: str = "sensor file") -> None:
+    """Put the sensor file ``src`` at ``dst`` inside the dataset: a copy (``copy``) or a symbolic link to its
+    absolute path, replacing what was there; a missing ``src`` is an error naming it (``what`` it is)."""
+    if not src.is_file():
+        raise InputError(f"{what} not found", file=src)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists() or dst.is_symlink():
+        dst.unlink()
+    if copy:
+        shutil.copyfile(src, dst)
+    else:
+        os.symlink(os.path.abspath(src), dst)
 
 
 # --- poses on the road ---------------------------------------------------------------------

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 from pathlib import Path
 from typing import Callable
 
@@ -39,7 +37,7 @@ from ..geometry import QUERY_M, EgoFrame, Pose2D
 from ..synth.search_window import perturbed_window, sample_rng
 from ..raster import CLASSES
 from ..vector.nuscenes import read_nuscenes_map
-from .common import BuildSummary, MapStore, check_inside
+from .common import BuildSummary, MapStore, check_inside, link_sensor
 
 __all__ = ["build_nuscenes", "scenes_of_split", "quaternion_matrix"]
 
@@ -145,18 +143,6 @@ def _by_unique(rows: list, key: str, path: Path) -> dict:
                              f"cannot be told", file=path, key=f"[{i}].{key}")
         out[v], first[v] = r, i
     return out
-
-
-def _link(src: Path, dst: Path, copy: bool) -> None:
-    if not src.is_file():
-        raise InputError("sensor file not found", file=src)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if dst.exists() or dst.is_symlink():
-        dst.unlink()
-    if copy:
-        shutil.copyfile(src, dst)
-    else:
-        os.symlink(os.path.abspath(src), dst)
 
 
 def build_nuscenes(dataroot, out, *, version: str = "v1.0-trainval", split: str = "val", seed: int = 0,
@@ -295,7 +281,7 @@ def _sensors(tb: _Tables, dataroot: Path, out: Path, sds: dict, copy: bool, came
     cs = tb.get("calibrated_sensor", lsd["calibrated_sensor_token"], where=f"sample_data({lsd['token']})")
     fn = tb.field("sample_data", lsd, "filename")
     rel = "sensors/" + fn
-    _link(dataroot / fn, out / rel, copy)
+    link_sensor(dataroot / fn, out / rel, copy)
     T = _se3(cs, file=tb.files["calibrated_sensor"], key=f"calibrated_sensor({cs['token']})")
     entry = {"lidar": rel, "lidar_format": "nuscenes_bin", "T_ego_lidar": T.tolist()}
     if cameras:
@@ -311,7 +297,7 @@ def _sensors(tb: _Tables, dataroot: Path, out: Path, sds: dict, copy: bool, came
                                  key=ccs["token"])
             fn = tb.field("sample_data", sd, "filename")
             crel = "sensors/" + fn
-            _link(dataroot / fn, out / crel, copy)
+            link_sensor(dataroot / fn, out / crel, copy)
             cams.append({"name": ch, "image": crel, "K": np.asarray(K, float).tolist(),
                          "T_ego_cam": _se3(ccs, file=tb.files["calibrated_sensor"],
                                            key=f"calibrated_sensor({ccs['token']})").tolist()})
