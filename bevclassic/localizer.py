@@ -24,6 +24,7 @@ import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
@@ -117,14 +118,18 @@ class LocalizerConfig:
     def __post_init__(self):
         # the ranges and choices above, for a config built directly too (from_mapping checks a mapping's)
         check_options(self, "localizer")
-        # a blank path (`--set calibration=` with the variable unset) read as "." and said the table was not found
+        # a blank path is refused: Path("") is the working directory
         if not isinstance(self.calibration, str) or not self.calibration.strip():
             raise ConfigError(f"localizer.calibration: must be 'auto', 'none' or the path of a p_2m table, got "
                               f"{self.calibration!r}")
+        if self.calibration not in ("auto", "none"):
+            # absolute, so that a run's recorded config names the table it used from any working directory
+            # (--preset RUN_FOLDER elsewhere, a Dask worker started in another folder)
+            object.__setattr__(self, "calibration", str(Path(self.calibration).expanduser().absolute()))
 
     @classmethod
     def from_mapping(cls, data: Mapping | None) -> "LocalizerConfig":
-        return from_mapping(cls, data or {}, where="localizer")
+        return from_mapping(cls, data, where="localizer")
 
     def to_mapping(self) -> dict:
         return to_mapping(self)

@@ -223,3 +223,46 @@ def test_an_aligner_confidence_outside_0_1_is_refused_naming_the_aligner_and_nan
     loc.aligner = _FixedAligner(0.75)
     r = loc.localize(inputs, window, grid)
     assert r.ok and r.confidence == 0.75
+
+
+# --- review26 #12, #28: the calibration path a run records; a falsy non-mapping config ------------------------------
+def test_a_table_given_by_a_relative_path_is_recorded_absolute(tmp_path, monkeypatch):
+    import json
+
+    from bevclassic.integrity import CALIBRATION_DIR
+    from bevclassic.localizer import LocalizerConfig
+
+    (tmp_path / "mytable.json").write_text((CALIBRATION_DIR / "fast.json").read_text())
+    monkeypatch.chdir(tmp_path)
+    cfg = LocalizerConfig.from_mapping({"calibration": "mytable.json"})
+    assert cfg.calibration == str(tmp_path / "mytable.json")
+    monkeypatch.chdir("/")
+    again = LocalizerConfig.from_mapping(json.loads(json.dumps(cfg.to_mapping())))  # a run's record, elsewhere
+    assert again.calibration == str(tmp_path / "mytable.json")
+    assert LocalizerConfig.from_mapping({"calibration": "none"}).calibration == "none"
+
+
+def test_a_localizer_config_that_is_not_a_mapping_is_refused_even_when_empty():
+    import pytest
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import LocalizerConfig
+
+    for bad in ([], 0, False, ()):
+        with pytest.raises(ConfigError, match="expected a mapping"):
+            LocalizerConfig.from_mapping(bad)
+    assert LocalizerConfig.from_mapping(None) == LocalizerConfig()
+
+
+# --- a camera simulation keyed by id(town): a freed town's id taken by the next (flaky IndexError under xdist) ------
+def test_a_towns_camera_appearance_is_never_served_to_another_town_that_took_its_id(monkeypatch):
+    from bevclassic.camera import simulate
+    from bevclassic.synth import make_town
+
+    cfg = simulate.SimCameraConfig()
+    big, small = make_town(41, size_m=600.0), make_town(42, size_m=300.0)
+    monkeypatch.setattr(simulate, "_CACHE", {})
+    monkeypatch.setattr(simulate, "id", lambda obj: 7, raising=False)  # what CPython does with a freed object's id
+    assert simulate._appearance(big, cfg)["albedo"].shape[:2] == big.frame.shape
+    assert simulate._appearance(small, cfg)["albedo"].shape[:2] == small.frame.shape
+    assert simulate._appearance(small, cfg) is simulate._appearance(small, cfg)  # still cached for one town

@@ -123,10 +123,11 @@ _CACHE: dict = {}
 
 
 def _appearance(town, config: SimCameraConfig):
-    key = (id(town), config.yellow_fraction)
+    # the town itself, not its id(): a town freed after its cameras were rendered gives its id to the next,
+    # whose cameras would then be drawn from the old town's appearance (another size: an IndexError at best)
     hit = _CACHE.get("town")
-    if hit is not None and hit[0] == key:
-        return hit[1]
+    if hit is not None and hit[0] is town and hit[1] == config.yellow_fraction:
+        return hit[2]
     import cv2
 
     rng = np.random.default_rng(int(getattr(town, "seed", 0)) + 7)
@@ -168,7 +169,7 @@ def _appearance(town, config: SimCameraConfig):
     # metres from each pixel centre to the nearest obstacle pixel centre (lets the march skip)
     free = cv2.distanceTransform((app["obst"] <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     app["free_m"] = (free.astype(np.float64) * res).reshape(-1)
-    _CACHE["town"] = (key, app)
+    _CACHE["town"] = (town, config.yellow_fraction, app)
     return app
 
 
