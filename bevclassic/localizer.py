@@ -32,7 +32,7 @@ import numpy as np
 from . import integrity, registry
 from .config import check_options, from_mapping, option, to_mapping
 from .predictions import Hypothesis
-from .errors import ConfigError
+from .errors import ConfigError, InputError
 from .geometry import Pose2D
 from .grid import SearchGrid
 from .raster import BEVRaster, MapRaster
@@ -332,6 +332,21 @@ class Localizer:
         """The retriever's per-window index (build once, reuse for every sample in it)."""
         return self.retriever.prepare(window, grid)
 
+    def _check_inputs(self, inputs: SensorInput) -> None:
+        """Refuse inputs the configuration's (built-in) segmenter cannot make a BEV of, naming what it needs."""
+        from .segmentation import auto
+
+        name = self.config.segmenter.name
+        if name not in auto.NEEDS:
+            return  # a plugin: its own segment() says what it lacks
+        needs, test = auto.NEEDS[name]
+        content = auto._content(inputs.query is not None, inputs.sensors)
+        if not test(*content):
+            given = [what for what, has in zip(("a query raster", "sensors.lidar", "sensors.cameras"), content) if has]
+            raise InputError(f"the '{name}' segmenter needs {needs}; these inputs give "
+                             f"{' and '.join(given) or 'nothing it can use'} (segmenter 'query' or 'auto' localizes "
+                             "a BEV query raster)")
+
     def _bev_from_sensors(self, query: bool, sensors) -> bool:
         """Whether the segmenter builds a sample's BEV (with or without a query raster) from its sensors."""
         from .segmentation.auto import builds_from_sensors
@@ -456,6 +471,7 @@ class Localizer:
         """
         from .mapindex import build_index, supports_map_index
 
+        self._check_inputs(inputs)  # before the map's index, which takes seconds to minutes on a city
         window = map_raster.crop(grid.window)
         if not supports_map_index(self.retriever):
             return self.localize(inputs, window, grid, history=history)

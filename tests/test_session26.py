@@ -266,3 +266,23 @@ def test_a_towns_camera_appearance_is_never_served_to_another_town_that_took_its
     assert simulate._appearance(big, cfg)["albedo"].shape[:2] == big.frame.shape
     assert simulate._appearance(small, cfg)["albedo"].shape[:2] == small.frame.shape
     assert simulate._appearance(small, cfg) is simulate._appearance(small, cfg)  # still cached for one town
+
+
+# --- review26 #24: bc.localize with a preset that builds its BEV from sensors ---------------------------------------
+def test_localizing_a_query_raster_with_a_sensor_segmenter_is_refused_before_the_maps_index(monkeypatch):
+    import pytest
+
+    import bevclassic.mapindex as MI
+    from bevclassic.errors import InputError
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    pose, window, grid, inputs = _one_road_case()
+    built = []
+    monkeypatch.setattr(MI, "build_index", lambda *a, **k: built.append(1))
+    for preset in ("lidar", "fusion"):
+        loc = Localizer(resolve(preset)[1])
+        with pytest.raises(InputError, match=f"the '{loc.config.segmenter.name}' segmenter needs sensors.lidar.*"
+                                             "these inputs give a query raster"):
+            loc.localize_map(inputs, window, grid)
+    assert built == []  # was 5 s of a map index on the demo town, then the error
