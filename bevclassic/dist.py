@@ -237,7 +237,7 @@ def run_on_dask(address: str, root: str, cfg: dict, ids: Sequence[str], writer,
             raise BevError(f"{len(bad)} Dask worker(s) cannot open the dataset {root} (every worker must see "
                            f"it at this path), e.g. {w}: {why}")
         n_workers = len(client.scheduler_info()["workers"])
-        cfg_json = json.dumps(cfg, sort_keys=True)
+        cfg_json = json.dumps(cfg)  # keys in their order: a mapping option's order means something (channels)
         run_id = uuid.uuid4().hex  # the workers' state is this run's: the dataset as it is now
         # submitted in window order: the scheduler runs earlier submissions first
         futures = [client.submit(localize_chunk_task, root, cfg_json, chunk, allow_outside, run_id, pure=False,

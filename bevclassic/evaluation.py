@@ -401,8 +401,12 @@ def _check_config(out: Path, record: dict) -> tuple[list[str], dict]:
                 raise ConfigError(f"{path} cannot be read ({why}), so nothing tells which dataset and config "
                                   f"wrote {pred.name}; resuming could mix results. Use a new --out folder (or "
                                   f"delete {CONFIG_FILE} to take {pred.name} as this run's)")
-        if old is not None and (old.get("localizer") != record["localizer"]
-                                or old.get("dataset") != record["dataset"]):
+        if old is not None and old.get("dataset") == record["dataset"] and _recorded_before_resolving(
+                old.get("localizer"), record["localizer"]):
+            notes.append(f"{path} was written before bevclassic recorded every stage option: its earlier lines are "
+                         "taken as run with today's defaults, which it cannot confirm")
+        elif old is not None and (old.get("localizer") != record["localizer"]
+                                  or old.get("dataset") != record["dataset"]):
             raise ConfigError(f"{out} holds a run with a different dataset or localizer config "
                               f"(see {path}); resuming would mix results. Use a new --out folder.")
         before = old.get("versions") if old is not None else None
@@ -427,6 +431,19 @@ def _check_config(out: Path, record: dict) -> tuple[list[str], dict]:
             record = dict(record, foreign_lines=True)
     atomic_write_text(path, json.dumps(record, indent=2, allow_nan=False) + "\n")
     return notes, record
+
+
+def _recorded_before_resolving(old, new: Mapping) -> bool:
+    """Whether a run folder's recorded localizer ``old`` is one written before records held every stage option
+    (options as given) that resolves, today, to ``new``."""
+    from .localizer import LocalizerConfig
+
+    if not isinstance(old, Mapping) or old == new:
+        return False
+    try:
+        return LocalizerConfig.from_mapping(old).resolved() == new
+    except ConfigError:
+        return False
 
 
 def _holds_foreign_lines(path: Path) -> bool:
@@ -698,7 +715,7 @@ def _check_arguments(dataset_dir, config, *, label, workers, limit, plots, hooks
     if isinstance(config, os.PathLike):  # a preset file: "expected a mapping of options, got PosixPath(...)"
         raise ConfigError(f"config must be a mapping of localizer options, got the path {str(config)!r}; a "
                           f"preset file is bevclassic.presets.resolve({str(config)!r})[1]")
-    cfg = LocalizerConfig.from_mapping(config).to_mapping()
+    cfg = LocalizerConfig.from_mapping(config).resolved()  # every option written out, as config.json records it
     label = label or _preset_named(cfg) or "custom"
     # unknown stages / stage options raise here, not inside a pool worker (the stages are not kept)
     retriever = (given if given is not None else Localizer(cfg)).retriever
@@ -862,6 +879,16 @@ def preset_changes(label: str, cfg: Mapping) -> list[str]:
         except (ConfigError, TypeError):
             return None
 
+    def derived(kind: str, name, options: dict, o: str) -> bool:
+        """Whether option ``o`` holds what the stage's Config derives from the other options (a run's record
+        writes it out: the place search's noise table of changed channels is no change of its own)."""
+        from .localizer import _stage_options
+
+        try:
+            return _stage_options(kind, name, {k: v for k, v in options.items() if k != o}).get(o) == options[o]
+        except (ConfigError, KeyError, TypeError, ValueError):
+            return False
+
     def walk(a, b, given, key: str) -> None:
         # a change is said as the run's config spells it (given)
         if isinstance(a, Mapping) and isinstance(b, Mapping):
@@ -879,7 +906,7 @@ def preset_changes(label: str, cfg: Mapping) -> list[str]:
                     oa, ob = dict(a.get(k) or {}), dict(b.get(k) or {})
                     for o in sorted(set(oa) | set(ob), key=str):
                         va, vb = oa.get(o, dflt.get(o)), ob.get(o, dflt.get(o))
-                        if va != vb:
+                        if va != vb and not derived(key, b.get("name"), ob, o):
                             shown = (given.get(k) or {}).get(o, vb)
                             out.append(f"{sub}.{o}={shown if isinstance(shown, str) else json.dumps(shown)}")
                     continue

@@ -134,6 +134,32 @@ class LocalizerConfig:
     def to_mapping(self) -> dict:
         return to_mapping(self)
 
+    def resolved(self) -> dict:
+        """:meth:`to_mapping` with every stage's options as the stage runs with them, its Config's defaults
+        filled in (but ``auto``'s options for the sensor segmenters it may use, which stay as given). What a run records
+        and ``bevclassic presets --show`` prints: options left at their defaults are written out, so the record
+        still says what ran after a later commit changes a default."""
+        out = self.to_mapping()
+        for kind in ("segmenter", "retriever", "aligner"):
+            out[kind]["options"] = _stage_options(kind, out[kind]["name"], out[kind]["options"])
+        return out
+
+
+def _stage_options(kind: str, name: str, options: Mapping) -> dict:
+    """A stage's options with its Config's defaults filled; as given where its Config cannot say itself (a
+    plugin whose Config does not survive to_mapping / from_mapping)."""
+    from .config import from_mapping as stage_config
+
+    cls = registry.get(kind, name).cls.Config
+    # (auto's options for the sensor segmenters it may hand a sample to stay as given: auto builds at once
+    # each one whose options are given, and a query-raster run must not build, nor be refused by, a camera's)
+    full = to_mapping(stage_config(cls, options, where=f"{kind}[{name}]"))
+    try:
+        same = to_mapping(stage_config(cls, full, where=f"{kind}[{name}]")) == full
+    except (ConfigError, TypeError, ValueError):
+        same = False
+    return full if same else dict(options)
+
 
 @dataclass(frozen=True, eq=False)
 class AlignedCandidate:

@@ -107,8 +107,9 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     its ``config.json``. A mapping is such
     options itself (``bc.preset("accurate")``, maybe edited), labelled "custom".
 
-    The mapping is checked by building a :class:`~bevclassic.localizer.LocalizerConfig`,
-    so an unknown key raises here, before any work starts.
+    The mapping is checked by building a :class:`~bevclassic.localizer.LocalizerConfig` and each stage's
+    options (:meth:`~bevclassic.localizer.LocalizerConfig.resolved`, which the result is: every option written
+    out), so an unknown key raises here, before any work starts.
     """
     from .localizer import LocalizerConfig
 
@@ -147,10 +148,13 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     if overrides is not None and not isinstance(overrides, Mapping):  # a list of "k=v" strings, the CLI's form
         raise ConfigError(f"overrides must be a mapping of dotted keys to values (e.g. {{'frames': 2}}), got "
                           f"{type(overrides).__name__} {overrides!r:.60}")
-    # dotted keys, as the message above and --set spell them: {'aligner.name': 'orb'} was "unknown key"
+    # every stage of the base named before the overrides: a stage renamed by one starts from its own defaults
+    # whether or not the base spelled the old stage's name (its options stay as given: a derived option, such
+    # as the place search's noise table of the channels, is derived again from what the overrides change)
+    base = LocalizerConfig.from_mapping(base).to_mapping()
+    # dotted keys, as the message above and --set spell them
     merged = apply_overrides(base, expand_dotted(overrides or {}))
-    cfg = LocalizerConfig.from_mapping(merged)
-    return label, cfg.to_mapping()
+    return label, LocalizerConfig.from_mapping(merged).resolved()
 
 
 def write_mirror(folder: str | Path, *, overwrite: bool = False, option: str = "folder") -> list[Path]:

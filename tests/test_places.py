@@ -489,7 +489,7 @@ def test_a_partial_noise_table_changes_its_channels_only():
     from bevclassic.config import parse_overrides
 
     _, cfg = resolve("fast", parse_overrides([f"retriever.options.place_noise.carpark_area={json.dumps(row)}"]))
-    assert cfg["retriever"]["options"]["place_noise"] == {"carpark_area": row}  # what the user wrote
+    assert cfg["retriever"]["options"]["place_noise"] == one.place_noise  # resolved: every channel's row
     from bevclassic.config import from_mapping
 
     r = from_mapping(PyramidRetriever.Config, cfg["retriever"]["options"])

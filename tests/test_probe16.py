@@ -205,7 +205,8 @@ def test_a_later_set_of_an_object_keeps_the_earlier_keys_and_a_plain_value_over_
 
     o = parse_overrides(["retriever.options.coarse_rotations=72", 'retriever.options={"supersample": 2}'])
     assert o == {"retriever": {"options": {"coarse_rotations": 72, "supersample": 2}}}  # 72 was dropped
-    assert resolve("fast", o)[1]["retriever"]["options"] == {"coarse_rotations": 72, "supersample": 2}
+    got = resolve("fast", o)[1]["retriever"]["options"]  # every option written out, these two as set
+    assert (got["coarse_rotations"], got["supersample"]) == (72, 2)
     assert parse_overrides(["frames=2", "frames=3"]) == {"frames": 3}  # a plain value: the last wins
     with pytest.raises(ConfigError, match="'aligner=5' conflicts with an earlier one"):
         parse_overrides(["aligner.name=orb", "aligner=5"])  # the other order already said so

@@ -285,7 +285,7 @@ def test_evaluate_takes_a_dataset_object_and_a_localizer_and_refuses_a_plots_str
     assert run.metrics["splits"]["overall"]["n"] == 1
     rec = json.loads((tmp_path / "r" / "config.json").read_text())
     assert rec["preset"] == "accurate" and rec["dataset"] == str((tmp_path / "d").resolve())
-    assert rec["localizer"] == bc.Localizer(bc.preset("accurate")).config.to_mapping()
+    assert rec["localizer"] == bc.Localizer(bc.preset("accurate")).config.resolved()
     with pytest.raises(ConfigError, match="plots must be True or False, got 'no'"):  # it drew them ('no' is truthy)
         bc.evaluate(ds, tmp_path / "r2", plots="no")
     assert not (tmp_path / "r2").exists()

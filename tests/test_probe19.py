@@ -492,6 +492,8 @@ def test_retriever_search_and_softening_options_are_bounded(retriever, option, v
     from bevclassic.localizer import Localizer
     from bevclassic.presets import resolve
 
-    _, cfg = resolve("fast", {f"retriever.name": retriever, f"retriever.options.{option}": value})
+    # refused where the config is resolved (each stage's options checked), before a Localizer
     with pytest.raises(ConfigError, match=rf"{option}: .* is out of range \(allowed: {re.escape(allowed)}\)"):
-        Localizer(cfg)
+        resolve("fast", {f"retriever.name": retriever, f"retriever.options.{option}": value})
+    with pytest.raises(ConfigError, match=rf"{option}: .* is out of range \(allowed: {re.escape(allowed)}\)"):
+        Localizer({"retriever": {"name": retriever, "options": {option: value}}})

@@ -83,19 +83,19 @@ def test_a_full_disk_names_the_file_a_rewrite_could_not_write_and_keeps_the_old_
 
     out = tmp_path / "r"
     bc.evaluate(small_dataset, out, plots=False)
-    before = (out / "metrics.json").read_bytes()
-    assert len(before) > 4096
-    # the resume rewrites metrics.json: "bevclassic eval: error: File too large", no file named
+    before = {name: (out / name).read_bytes() for name in ("config.json", "metrics.json")}
+    assert min(len(b) for b in before.values()) > 4096
+    # the resume rewrites config.json (then metrics.json): "bevclassic eval: error: File too large", no file named
     done = _limited_run(["eval", str(small_dataset), "--out", str(out), "--no-plots", "-q"], 4096)
     assert done.returncode == 1
-    assert f"File too large (the file there, if any, is unchanged): {out / 'metrics.json'}" in done.stderr
-    assert (out / "metrics.json").read_bytes() == before
+    assert f"File too large (the file there, if any, is unchanged): {out / 'config.json'}" in done.stderr
+    assert {name: (out / name).read_bytes() for name in before} == before
     assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
 
 
 def test_a_full_disk_names_the_picture_and_the_index_file(small_dataset, tmp_path):
     out = tmp_path / "r"
-    done = _limited_run(["eval", str(small_dataset), "--out", str(out), "-q"], 24 * 1024)
+    done = _limited_run(["eval", str(small_dataset), "--out", str(out), "-q"], 30 * 1024)  # config.json fits
     assert done.returncode == 1
     # a plot past the limit: "File too large" alone, and (savefig writing in place) a torn PNG could stay
     assert "File too large (the file there, if any, is unchanged): " in done.stderr

@@ -98,12 +98,12 @@ def test_camera_min_luminance_is_a_fraction(value, ok):
     from bevclassic.localizer import Localizer
     from bevclassic.presets import resolve
 
-    _, cfg = resolve("fast", {"segmenter": {"name": "camera", "options": {"ipm": {"min_luminance": value}}}})
+    over = {"segmenter": {"name": "camera", "options": {"ipm": {"min_luminance": value}}}}
     if ok:
-        assert Localizer(cfg).segmenter.config.ipm.min_luminance == value
+        assert Localizer(resolve("fast", over)[1]).segmenter.config.ipm.min_luminance == value
     else:
         with pytest.raises(ConfigError, match="min_luminance"):
-            Localizer(cfg)
+            resolve("fast", over)
 
 
 def test_a_table_whose_slide_cap_disagrees_with_its_fit_record_is_refused():

@@ -158,7 +158,7 @@ def test_an_option_set_to_its_default_is_no_change_from_the_preset():
 
     assert preset_changes(*resolve("fast", {"retriever.options.place_search_min_km2": 1})) == []
     assert preset_changes(*resolve("fast", {"aligner.options.corridor_reach_m": 60})) == [
-        "aligner.options.corridor_reach_m=60"]
+        "aligner.options.corridor_reach_m=60.0"]
 
 
 def test_another_tool_s_lines_stay_marked_when_the_first_eval_stops_on_one_of_them(noisy_town, tmp_path):

@@ -286,3 +286,58 @@ def test_localizing_a_query_raster_with_a_sensor_segmenter_is_refused_before_the
                                              "these inputs give a query raster"):
             loc.localize_map(inputs, window, grid)
     assert built == []  # was 5 s of a map index on the demo town, then the error
+
+
+# --- review26 #4, #27: the resolved config a run records holds every stage option -----------------------------------
+def test_a_resolved_config_writes_out_every_stage_option_and_reads_back_the_same():
+    from bevclassic import registry
+    from bevclassic.config import to_mapping
+    from bevclassic.localizer import LocalizerConfig
+    from bevclassic.presets import resolve
+
+    _, cfg = resolve("fast")
+    for kind in ("retriever", "aligner"):
+        defaults = to_mapping(registry.get(kind, cfg[kind]["name"]).cls.Config())
+        assert cfg[kind]["options"] == defaults and len(defaults) > 10
+    assert cfg["aligner"]["options"]["seed_margin"] == 0.03
+    assert LocalizerConfig.from_mapping(cfg).resolved() == cfg
+
+
+def test_a_stage_renamed_by_an_override_starts_from_its_own_defaults_whether_or_not_the_base_named_it():
+    from bevclassic.presets import resolve
+
+    named = {"retriever": {"name": "pyramid", "options": {"edge_sigma_m": 3.0}}}
+    unnamed = {"retriever": {"options": {"edge_sigma_m": 3.0}}}  # read as pyramid, the default
+    a = resolve(named, {"retriever.name": "correlation"})[1]
+    b = resolve(unnamed, {"retriever.name": "correlation"})[1]
+    assert a == b and a["retriever"]["options"]["edge_sigma_m"] != 3.0  # correlation's own default
+
+
+def test_a_run_folder_made_under_another_default_is_not_resumed_and_an_old_record_is_with_a_note(tmp_path):
+    import json
+
+    import pytest
+
+    import bevclassic as bc
+    from bevclassic.errors import ConfigError
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=7, samples=2, level="clean", town_size_m=500.0, window_m=500.0)
+    out = tmp_path / "r"
+    bc.evaluate(tmp_path / "d", out, plots=False, limit=1)
+    path = out / "config.json"
+    rec = json.loads(path.read_text())
+    # the same folder as if a later commit had changed the aligner's seed_margin default from 0.5 to 0.03
+    rec["localizer"]["aligner"]["options"]["seed_margin"] = 0.5
+    path.write_text(json.dumps(rec))
+    with pytest.raises(ConfigError, match="different dataset or localizer config"):
+        bc.evaluate(tmp_path / "d", out, plots=False)
+    # a record written before every option was (options as given): resumed, saying what it cannot confirm
+    for kind in ("segmenter", "retriever", "aligner"):
+        rec["localizer"][kind]["options"] = {}
+    path.write_text(json.dumps(rec))
+    notes = []
+    run = bc.evaluate(tmp_path / "d", out, plots=False, on_note=notes.append)
+    said = notes + list(run.notes)
+    assert run.skipped == 1 and any("before bevclassic recorded every stage option" in n for n in said)
+    assert json.loads(path.read_text())["localizer"]["aligner"]["options"]["seed_margin"] == 0.03

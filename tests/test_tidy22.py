@@ -466,10 +466,10 @@ def test_a_run_changed_from_its_preset_says_so_in_its_report_and_in_eval_compare
     assert report.startswith("# Evaluation: preset `fast`")  # recorded under its preset's name, as before
     assert "- changed from preset `fast`: `aligner.name=ecc`\n" in report
     assert main([*base, "--out", str(tmp_path / "c"), "--set", "aligner.options.corridor_reach_m=60"]) == 0
-    assert "- changed from preset `fast`: `aligner.options.corridor_reach_m=60`\n" in (
+    assert "- changed from preset `fast`: `aligner.options.corridor_reach_m=60.0`\n" in (
         tmp_path / "c" / "report.md").read_text()
     assert "changed from preset" not in (tmp_path / "a" / "report.md").read_text()
     capsys.readouterr()
     assert main(["eval-compare", str(tmp_path / "a"), str(tmp_path / "c")]) == 0
-    assert ("note: runs changed from their preset (c: aligner.options.corridor_reach_m=60): the preset column names "
+    assert ("note: runs changed from their preset (c: aligner.options.corridor_reach_m=60.0): the preset column names "
             "the preset they started from") in capsys.readouterr().err
