@@ -64,17 +64,30 @@ def pose_errors(pose: Pose2D, truth: Pose2D) -> dict:
             "yaw_err": float(dyaw), "flipped": bool(dyaw > 150.0)}
 
 
+def seed_search(aligner_config):
+    """The correlation search's options that decide which headings a candidate seeds: the correlation
+    aligner's own, or those of the correlation seed that ``ecc`` refines; None for an aligner that seeds no
+    correlation search (the feature aligners)."""
+    from .alignment.correlation import CorrelationAligner
+
+    for cfg in (aligner_config, getattr(aligner_config, "correlation", None)):
+        if isinstance(cfg, CorrelationAligner.Config):
+            return cfg
+    return None
+
+
 def seeds_hold(candidate, truth: Pose2D, aligner_config) -> bool:
     """Whether a heading the candidate seeds the fine stage with (its pose's, its alternatives',
     their reverses with ``seed_flip``) lies within the aligner's swept span of the true heading."""
-    if getattr(aligner_config, "ignore_seeds", False):
+    cfg = seed_search(aligner_config)
+    if cfg is None or cfg.ignore_seeds:
         return True
     seeds = ([candidate.pose.yaw] if candidate.pose is not None else []) + [y for y, _ in candidate.headings]
     if not seeds:  # no seed: every heading is swept
         return True
-    if getattr(aligner_config, "seed_flip", False):
+    if cfg.seed_flip:
         seeds += [s + math.pi for s in seeds]
-    span = float(getattr(aligner_config, "seed_span_deg", 180.0)) + 1.5  # + half the level-0 step
+    span = float(cfg.seed_span_deg) + 1.5  # + half the level-0 step
     return any(math.degrees(abs(angle_diff(s, truth.yaw))) <= span for s in seeds)
 
 

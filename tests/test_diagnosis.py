@@ -16,6 +16,13 @@ from bevclassic.raster import render_query
 from bevclassic.stages import SensorInput
 
 
+def _seed_cfg(**kw):
+    """The correlation aligner's Config with these seed options (what diagnosis reads)."""
+    from bevclassic.alignment.correlation import CorrelationAligner
+
+    return CorrelationAligner.Config(**kw)
+
+
 @pytest.fixture(scope="module")
 def junction():
     from conftest import junction_window
@@ -98,7 +105,7 @@ def _fake(level0, last, *, r0_pose, chosen_rank=0, seeds=(0.0,), cand_pose=None)
 
 def test_fine_loss_labels_each_way_the_fine_stage_loses_a_truth_it_had_in_its_block():
     truth = Pose2D(0.0, 0.0, 0.0)
-    cfg = SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
+    cfg = _seed_cfg(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
     wrong = Pose2D(30.0, 0.0, 0.0)
     near0 = [(0.0, (2.0, 1.0), 0.9, False), (0.0, (30.0, 0.0), 0.95, True)]
     far0 = [(0.0, (12.0, 0.0), 0.9, False), (0.0, (30.0, 0.0), 0.95, True)]
@@ -110,7 +117,7 @@ def test_fine_loss_labels_each_way_the_fine_stage_loses_a_truth_it_had_in_its_bl
     # seeds 20 deg and more off the true heading: the block search never swept it
     turned = _fake(near0, near_last, r0_pose=wrong, seeds=(math.radians(20.0), math.pi))
     assert fine_loss(turned, truth, cfg) == "seed_heading"
-    assert fine_loss(turned, truth, SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=True)) \
+    assert fine_loss(turned, truth, _seed_cfg(seed_span_deg=9.0, seed_flip=False, ignore_seeds=True)) \
         == "final_pick"
     assert fine_loss(_fake(near0, near_last, r0_pose=Pose2D(0.5, 0.0, 0.0), chosen_rank=1), truth, cfg) == "reselect"
     assert fine_loss(_fake(near0, near_last, r0_pose=None), truth, cfg) == "failed"
@@ -209,7 +216,7 @@ def test_with_top_k_the_block_of_any_aligned_candidate_counts_as_searched():
     near0 = _aligned(1, (7, 7), off)
     near0.alignment.debug = {"level0_states": [(0.0, (377.0, 125.0), 0.9, True)], "level2_states": states}
     r2 = _result([_aligned(0, (2, 2), far), near0], 1, ok=True, pose=off, cell_scores=scores, best_cell=(2, 2))
-    cfg = SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
+    cfg = _seed_cfg(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
     assert fine_loss(r2, truth, cfg, r2.aligned[1]) == "pruned"  # level 0 had it (2 m), the last level slid
 
 

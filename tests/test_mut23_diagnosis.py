@@ -14,7 +14,15 @@ from bevclassic.diagnosis import fine_loss, pose_errors, searched, seeds_hold, w
 from bevclassic.geometry import Pose2D
 from bevclassic.grid import SearchGrid
 
-CFG = SimpleNamespace(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
+
+def _seed_cfg(**kw):
+    """The correlation aligner's Config with these seed options (what diagnosis reads)."""
+    from bevclassic.alignment.correlation import CorrelationAligner
+
+    return CorrelationAligner.Config(**kw)
+
+
+CFG = _seed_cfg(seed_span_deg=9.0, seed_flip=False, ignore_seeds=False)
 TRUTH = Pose2D(0.0, 0.0, 0.0)
 WRONG = Pose2D(30.0, 0.0, 0.0)
 NEAR0 = [(0.0, (2.0, 1.0), 0.9, False), (0.0, (30.0, 0.0), 0.95, True)]
@@ -66,10 +74,10 @@ def test_seed_flip_adds_the_reverse_heading_and_no_seed_sweeps_every_heading():
     """DIA03 (seed_flip adds pi, not pi / 2) and DIA05 (a candidate without seeds holds any heading)."""
     cand = SimpleNamespace(pose=Pose2D(0.0, 0.0, 0.0), headings=())
     back = Pose2D(0.0, 0.0, math.pi)
-    assert seeds_hold(cand, back, SimpleNamespace(seed_span_deg=9.0, seed_flip=True, ignore_seeds=False))
+    assert seeds_hold(cand, back, _seed_cfg(seed_span_deg=9.0, seed_flip=True, ignore_seeds=False))
     assert not seeds_hold(cand, back, CFG)
     assert not seeds_hold(cand, Pose2D(0.0, 0.0, math.pi / 2),
-                          SimpleNamespace(seed_span_deg=9.0, seed_flip=True, ignore_seeds=False))
+                          _seed_cfg(seed_span_deg=9.0, seed_flip=True, ignore_seeds=False))
     assert seeds_hold(SimpleNamespace(pose=None, headings=()), back, CFG)
 
 

@@ -341,3 +341,21 @@ def test_a_run_folder_made_under_another_default_is_not_resumed_and_an_old_recor
     said = notes + list(run.notes)
     assert run.skipped == 1 and any("before bevclassic recorded every stage option" in n for n in said)
     assert json.loads(path.read_text())["localizer"]["aligner"]["options"]["seed_margin"] == 0.03
+
+
+# --- review26 #29: diagnosis reads ecc's correlation seed ----------------------------------------------------------
+def test_a_seed_heading_loss_is_seen_for_ecc_as_for_the_correlation_aligner():
+    import math
+
+    from bevclassic import registry
+    from bevclassic.diagnosis import seeds_hold
+    from bevclassic.geometry import Pose2D
+    from bevclassic.stages import Candidate
+
+    truth = Pose2D(0.0, 0.0, 0.0)
+    off = Candidate((0, 0), 1.0, pose=Pose2D(0.0, 0.0, math.radians(90)))  # seeded 90 deg off the truth
+    near = Candidate((0, 0), 1.0, pose=Pose2D(0.0, 0.0, math.radians(5)))
+    for name in ("correlation", "ecc"):
+        cfg = registry.create("aligner", name).config
+        assert not seeds_hold(off, truth, cfg) and seeds_hold(near, truth, cfg), name  # ecc said True: 180 deg
+    assert seeds_hold(off, truth, registry.create("aligner", "orb").config)  # a feature aligner seeds nothing
