@@ -1213,7 +1213,13 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
         from .integrity import uncalibrated_reason
         from .localizer import LocalizerConfig
 
-        why = uncalibrated_reason(LocalizerConfig.from_mapping(config))
+        from .segmentation.auto import plan
+
+        cfg = LocalizerConfig.from_mapping(config)
+        why = uncalibrated_reason(cfg)
+        if not why:  # auto chooses per sample: its camera BEVs are rated by a table fitted on none
+            cameras = plan(cfg.segmenter.name, [ds[i] for i in ids])[0].get("camera", 0)
+            why = cameras and f"{cameras} of {len(ids)} samples: {uncalibrated_reason(cfg, 'camera')}"
         if why:  # the paper's ORB / SIFT baselines: the table's features are the correlation aligner's
             metrics["p_2m_uncalibrated"] = why
     if wall_s is not None and new:

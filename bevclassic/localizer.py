@@ -451,7 +451,7 @@ class Localizer:
             # p_2m and hypotheses from the evidence (never the truth); see bevclassic.integrity
             with watch("integrity"):
                 result = integrity.assess(result, window, self.config, made_by)
-            result = replace(result, accepted=self.decide(result))
+            result = replace(result, accepted=self.decide(result, made_by))
             watch.times["total"] = watch.elapsed()
             return result
 
@@ -469,11 +469,12 @@ class Localizer:
                                        f"{self.config.min_confidence:.3f}", best.confidence, aligned, chosen)
         return finish(True, best.pose, "", best.confidence, aligned, chosen)
 
-    def decide(self, result: LocalizationResult) -> bool | None:
+    def decide(self, result: LocalizationResult, segmenter: str | None = None) -> bool | None:
         """ACCEPT (True) or REJECT (False) a result at ``accept_p_2m``; None (UNRATED) when this
-        configuration's p_2m is not a calibrated probability (see :attr:`LocalizationResult.accepted`)."""
+        configuration's p_2m (for a BEV made by ``segmenter``, where ``auto`` chose) is not a calibrated
+        probability (see :attr:`LocalizationResult.accepted`)."""
         c = self.config
-        if not integrity.estimates_p_2m(c) or integrity.uncalibrated_reason(c) is not None:
+        if not integrity.estimates_p_2m(c) or integrity.uncalibrated_reason(c, segmenter) is not None:
             return None
         return bool(result.pose is not None and result.p_2m >= c.accept_p_2m)
 

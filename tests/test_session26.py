@@ -359,3 +359,48 @@ def test_a_seed_heading_loss_is_seen_for_ecc_as_for_the_correlation_aligner():
         cfg = registry.create("aligner", name).config
         assert not seeds_hold(off, truth, cfg) and seeds_hold(near, truth, cfg), name  # ecc said True: 180 deg
     assert seeds_hold(off, truth, registry.create("aligner", "orb").config)  # a feature aligner seeds nothing
+
+
+# --- review26 #2: what the committed tables were not fitted on is not called calibrated ------------------------------
+def test_a_camera_bev_and_a_retriever_the_tables_never_saw_are_unrated():
+    from dataclasses import replace
+
+    from bevclassic.integrity import uncalibrated_reason
+    from bevclassic.localizer import LocalizerConfig
+    from bevclassic.presets import resolve
+
+    fast = LocalizerConfig.from_mapping(resolve("fast")[1])
+    assert uncalibrated_reason(fast) is None and uncalibrated_reason(fast, "query") is None
+    assert uncalibrated_reason(fast, "lidar") is None and uncalibrated_reason(fast, "fusion") is None
+    assert "camera BEVs" in uncalibrated_reason(fast, "camera")  # auto's choice for a cameras-only sample
+    camera = replace(fast, segmenter=replace(fast.segmenter, name="camera", options={}))
+    assert "camera BEVs" in uncalibrated_reason(camera)
+    for name in ("descriptors", "learned"):
+        other = replace(fast, retriever=replace(fast.retriever, name=name, options={}))
+        assert f"retriever '{name}'" in uncalibrated_reason(other)
+    accurate = LocalizerConfig.from_mapping(resolve("accurate")[1])  # measured calibrated (trust.md, session 22)
+    assert uncalibrated_reason(accurate) is None
+    assert uncalibrated_reason(replace(camera, calibration="none")) is None
+
+
+def test_a_cameras_only_sample_under_auto_is_unrated(tmp_path):
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=8, samples=1, level="noisy", sensors=("camera",), town_size_m=500.0,
+                  window_m=500.0)
+    ds = Dataset(tmp_path / "d")
+    s = ds.samples[0]
+    if s.query is not None:  # the camera sample also carries a query raster: auto would read that
+        import json
+
+        lines = [json.loads(x) for x in (tmp_path / "d" / "samples.jsonl").read_text().splitlines()]
+        for x in lines:
+            x.pop("query", None), x.pop("query_valid", None), x.pop("history", None)
+        (tmp_path / "d" / "samples.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+        ds = Dataset(tmp_path / "d")
+        s = ds.samples[0]
+    r = Localizer(resolve("fast")[1]).localize_sample(ds, s)
+    assert r.p_2m is not None and r.accepted is None  # was ACCEPT / REJECT on a table never fitted on cameras

@@ -206,8 +206,10 @@ def test_localize_prints_accept_or_reject_at_the_preset_threshold(tmp_path, caps
 
     ds = tmp_path / "ds"
     make_planted_dataset(ds, n=2, seed=11)
-    # the planted retriever, the correlation aligner (its p_2m is the calibrated one)
-    planted = ["--set", "retriever.name=test-planted", "--set", "aligner.name=correlation"]
+    # the planted retriever, the correlation aligner; the fast table by path (the user's own claim that it
+    # holds: auto would call a retriever the tables never saw unrated)
+    planted = ["--set", "retriever.name=test-planted", "--set", "aligner.name=correlation",
+               "--set", f"calibration={integrity.CALIBRATION_DIR / 'fast.json'}"]
     for threshold, word in ((0.0, "ACCEPT"), (1.0, "REJECT")):
         out = tmp_path / f"b{threshold}"
         assert main(["localize", str(ds), "--id", "s000", "--out", str(out), *planted,

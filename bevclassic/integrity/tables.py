@@ -38,16 +38,33 @@ def table_segmenters(config) -> tuple[str | None, ...]:
     return (None, "lidar") if config.segmenter.name == "auto" else (None,)
 
 
-def uncalibrated_reason(config) -> str | None:
-    """Why the p_2m a localizer configuration writes is not calibrated, or None when it is (as far
-    as the table can tell): the committed tables are fitted on the correlation aligner's evidence,
-    so another aligner's p_2m comes from its coarse and query features alone (:data:`MISSING`)."""
-    # ecc refines a correlation seed and carries its evidence (the seed's level states)
-    if config.calibration != "auto" or config.aligner.name in ("correlation", "ecc"):
+#: the stages the committed tables were fitted (fast, lidar) or measured (accurate: trust.md) with; ecc refines a
+#: correlation seed and carries its evidence (the seed's level states)
+CALIBRATED_ALIGNERS = ("correlation", "ecc")
+CALIBRATED_RETRIEVERS = ("pyramid", "correlation")
+
+
+def uncalibrated_reason(config, segmenter: str | None = None) -> str | None:
+    """Why the p_2m a localizer configuration writes (for a BEV made by ``segmenter``, see :func:`family_of`) is
+    not calibrated, or None when it is (as far as the tables can tell). The committed tables are fitted on the
+    correlation aligner's evidence, the pyramid retriever's coarse evidence and query rasters or lidar / fusion
+    BEVs: another aligner's p_2m comes from its coarse and query features alone (:data:`MISSING`), another
+    retriever's coarse features mean something else, and a camera BEV was never in a fit. ``auto`` decides per
+    sample: with ``segmenter`` None its reason is None (its camera samples are rated by their own call)."""
+    if config.calibration != "auto":
         return None
-    return (f"the {family_of(config)} p_2m table was fitted on the correlation aligner's evidence; aligner "
-            f"'{config.aligner.name}' lacks its fine-stage features, so this p_2m is not calibrated and the "
-            f"integrity metrics describe an uncalibrated score")
+    tail = "so this p_2m is not calibrated and the integrity metrics describe an uncalibrated score"
+    if config.aligner.name not in CALIBRATED_ALIGNERS:
+        return (f"the {family_of(config, segmenter)} p_2m table was fitted on the correlation aligner's evidence; "
+                f"aligner '{config.aligner.name}' lacks its fine-stage features, {tail}")
+    if config.retriever.name not in CALIBRATED_RETRIEVERS:
+        return (f"the {family_of(config, segmenter)} p_2m table was fitted on the pyramid retriever's coarse "
+                f"evidence; retriever '{config.retriever.name}' gives other coarse features, {tail}")
+    made = segmenter or config.segmenter.name
+    if made == "camera":  # the tables' BEVs: query rasters (fast), lidar and fusion BEVs (lidar)
+        return (f"no p_2m table was fitted on camera BEVs (the {family_of(config, made)} table, fitted on query "
+                f"rasters, rates them), {tail}")
+    return None
 
 
 def _stamp(path) -> tuple[int, int] | None:
