@@ -18,10 +18,11 @@ from typing import Any, Iterator, Sequence
 
 from .errors import BevError, DatasetError, InputError
 
-__all__ = ["load_json", "json_loads", "read_jsonl", "MAX_LINE_BYTES", "SMALL_JSON_BYTES", "not_a_file", "atomic_writer",
-           "atomic_write_bytes", "atomic_write_text", "named_os_error", "is_empty_path", "check_not_empty",
-           "empty_path_message", "check_out_dir", "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE",
-           "LOCK_NAMES", "lock_holder", "open_lock", "take_lock", "is_lock_name", "render_lock_name"]
+__all__ = ["load_json", "json_loads", "DuplicateKeyError", "duplicate_key_message", "read_jsonl", "MAX_LINE_BYTES",
+           "SMALL_JSON_BYTES", "not_a_file", "atomic_writer", "atomic_write_bytes", "atomic_write_text",
+           "named_os_error", "is_empty_path", "check_not_empty", "empty_path_message", "check_out_dir",
+           "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock",
+           "take_lock", "is_lock_name", "render_lock_name"]
 
 
 def _json_int(text: str) -> int | float:
@@ -33,10 +34,77 @@ def _json_int(text: str) -> int | float:
     return v
 
 
+class DuplicateKeyError(json.JSONDecodeError):
+    """A JSON object names one key twice. JSON readers differ on which value counts (Python's keeps the last,
+    others the first or refuse), so a user's file with ``"resolution_m"`` twice is refused, not read one way.
+    A JSONDecodeError, so that whoever reports malformed JSON reports this with its line and column."""
+
+    def __init__(self, key: str, doc: str, pos: int):
+        self.duplicate_key = key
+        super().__init__(f"key {key!r} given twice in one object", doc, pos)
+
+
+class _Duplicate(Exception):
+    pass
+
+
+def _unique_pairs(pairs: list) -> dict:
+    d = dict(pairs)
+    if len(d) != len(pairs):
+        raise _Duplicate
+    return d
+
+
+def _locate_duplicate(text: str) -> DuplicateKeyError:
+    """The error for the first object (in document order of its end) of ``text`` naming a key twice, at that
+    key's second occurrence. Only for a text known to hold one: it parses again with the pure-Python scanner,
+    which tells where each object starts."""
+    from json import decoder, scanner
+
+    plain = json.JSONDecoder(parse_int=_json_int)
+
+    def parse_object(s_and_end, strict, scan_once, object_hook, object_pairs_hook, memo=None):
+        pairs, end = decoder.JSONObject(s_and_end, strict, scan_once, None, list, memo)
+        if len(set(k for k, _ in pairs)) == len(pairs):
+            return dict(pairs), end
+        s, pos = s_and_end  # pos: just after the object's "{"; walk its members to the repeated key
+        ws = decoder.WHITESPACE.match
+        seen = set()
+        while True:
+            pos = ws(s, pos).end()
+            key, after = decoder.scanstring(s, pos + 1, strict)
+            if key in seen:
+                raise DuplicateKeyError(key, s, pos)
+            seen.add(key)
+            pos = ws(s, ws(s, after).end() + 1).end()  # past the ":"
+            _, pos = plain.raw_decode(s, pos)
+            pos = ws(s, pos).end() + 1  # past the ","
+
+    dec = json.JSONDecoder(parse_int=_json_int)
+    dec.parse_object = parse_object
+    dec.scan_once = scanner.py_make_scanner(dec)
+    try:
+        dec.decode(text)
+    except DuplicateKeyError as e:
+        return e
+    raise AssertionError("no repeated key found where the fast parse saw one")  # pragma: no cover
+
+
+def duplicate_key_message(e: DuplicateKeyError) -> str:
+    """What a reader says of ``e``, after the file, line and key."""
+    return f"given twice in one object (the second at column {e.colno}): readers differ on which value counts"
+
+
 def json_loads(text: str) -> Any:
     """``json.loads`` of a user's file: an integer literal past float range (``1000...0``, 400
-    digits) reads as +-inf, where math.isfinite on it raised OverflowError, a traceback."""
-    return json.loads(text, parse_int=_json_int)
+    digits) reads as +-inf, where math.isfinite on it raised OverflowError, a traceback; an object naming a key
+    twice raises :class:`DuplicateKeyError` (a JSONDecodeError) at that key's line and column. The check costs
+    ~20% of the parse (61 MB of AV2 map JSON: 1.38 s -> 1.65 s); only a text that has a repeated key is parsed
+    again to find it."""
+    try:
+        return json.loads(text, parse_int=_json_int, object_pairs_hook=_unique_pairs)
+    except _Duplicate:
+        raise _locate_duplicate(text) from None
 
 
 def not_a_file(path: str | Path, what: str = "file") -> str:
@@ -75,6 +143,8 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
     try:
         # utf-8-sig: a byte-order mark (some Windows editors write one) is not an error
         return json_loads(path.read_text(encoding="utf-8-sig"))
+    except DuplicateKeyError as e:
+        raise error(duplicate_key_message(e), file=path, line=e.lineno, key=e.duplicate_key) from None
     except json.JSONDecodeError as e:
         raise error(f"malformed JSON ({e.msg} at line {e.lineno} column {e.colno})",
                     file=path, line=e.lineno) from None
@@ -110,6 +180,8 @@ def read_jsonl(path: str | Path, *, error: type[InputError] = DatasetError) -> I
                 continue
             try:
                 yield i, json_loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
+            except DuplicateKeyError as e:
+                raise error(duplicate_key_message(e), file=path, line=i, key=e.duplicate_key) from None
             except json.JSONDecodeError as e:
                 raise error(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
             except RecursionError:

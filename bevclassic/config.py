@@ -21,7 +21,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Iterator, Mapping
 
-from ._io import SMALL_JSON_BYTES, json_loads, load_json
+from ._io import SMALL_JSON_BYTES, DuplicateKeyError, duplicate_key_message, json_loads, load_json
 from .errors import ConfigError, ConfigFileError
 
 __all__ = ["from_mapping", "to_mapping", "parse_overrides", "expand_dotted", "apply_overrides", "fields_of", "Range",
@@ -296,6 +296,8 @@ def load_config_json(path) -> Any:
 def _parse_value(text: str, key: str) -> Any:
     try:
         return json_loads(text)
+    except DuplicateKeyError as e:  # JSON, but one whose meaning readers differ on: not the text it is
+        raise ConfigError(f"override {key}: key {e.duplicate_key!r} {duplicate_key_message(e)}") from None
     except json.JSONDecodeError:
         return text
     except RecursionError:

@@ -402,7 +402,7 @@ def test_bev_T_with_an_integer_past_float_range_and_av2_sweep_poses_too_deep_are
     pts.tofile(tmp_path / "c.bin")
     big = "1" + "0" * 400
     T = f"[[{big},0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"  # was "OverflowError: int too large to convert to float"
-    assert main(["bev", str(tmp_path / "c.bin"), "--out", str(tmp_path / "b"), "--T", T]) == 1
+    assert main(["bev", str(tmp_path / "c.bin"), "--out", str(tmp_path / "b"), "--T", T]) == 2  # a usage error (probe26)
     # named as the option (session 19; it was the dataset's key 'sensors.T_ego_lidar')
     assert "--T: must be a finite 4x4 matrix" in capsys.readouterr().err
     log = tmp_path / "log"

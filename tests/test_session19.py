@@ -76,8 +76,8 @@ def test_bev_T_takes_a_json_file_and_names_the_option(tmp_path, capsys):
     (tmp_path / "bad.json").write_text(json.dumps(transposed))
     assert main(base + ["--out", str(tmp_path / "b"), "--T", str(tmp_path / "bad.json")]) == 1
     err = capsys.readouterr().err
-    assert f"--T {tmp_path / 'bad.json'}: last row is" in err and "sensors.T_ego_lidar" not in err, err
-    assert main(base + ["--out", str(tmp_path / "r"), "--T", "[[1, 2], [3]]"]) == 1
+    assert f"{tmp_path / 'bad.json'}: last row is" in err and "sensors.T_ego_lidar" not in err, err
+    assert main(base + ["--out", str(tmp_path / "r"), "--T", "[[1, 2], [3]]"]) == 2  # a usage error (probe26)
     assert "--T: must be a finite 4x4 matrix of numbers" in capsys.readouterr().err
 
 

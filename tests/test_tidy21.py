@@ -206,13 +206,13 @@ def test_a_learned_model_of_other_classes_is_refused_naming_them_and_the_model(t
 
 
 # --- bev --T: what is taken, said by the help and by each error, naming the option --------------------------
-@pytest.mark.parametrize("given, said", [
-    ("missing.json", "--T missing.json: no such file; --T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or "
-                     "a JSON file holding only that matrix"),
-    ("eye", "--T eye: not a JSON matrix and no such file; --T takes a 4x4 matrix"),
-    ("cal.json", "--T cal.json: holds a JSON object (keys: T_ego_lidar), not a matrix; --T takes a 4x4 matrix"),
+@pytest.mark.parametrize("given, said, code", [  # a bad value is a usage error, a bad file's content bad data
+    ("missing.json", "--T missing.json: JSON file not found; --T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], "
+                     "...]) or a JSON file holding only that matrix", 2),
+    ("eye", "--T eye: not a JSON matrix and no such file; --T takes a 4x4 matrix", 2),
+    ("cal.json", "cal.json: holds a JSON object (keys: T_ego_lidar), not a matrix; --T takes a 4x4 matrix", 1),
 ])
-def test_bev_T_says_what_it_takes(tmp_path, capsys, monkeypatch, given, said):
+def test_bev_T_says_what_it_takes(tmp_path, capsys, monkeypatch, given, said, code):
     """A mistyped file name was "--T is not valid JSON: Expecting value: line 1 column 1 (char 0)", and a
     calibration record {"T_ego_lidar": ...} "must be a finite 4x4 matrix of numbers" (probe19)."""
     from bevclassic.cli import main
@@ -224,7 +224,7 @@ def test_bev_T_says_what_it_takes(tmp_path, capsys, monkeypatch, given, said):
     (tmp_path / "cal.json").write_text(json.dumps({"T_ego_lidar": eye}))
     (tmp_path / "only.json").write_text(json.dumps(eye))
     base = ["bev", "a.bin", "--format", "kitti_bin", "-q"]
-    assert main(base + ["--out", "bad", "--T", given]) == 1
+    assert main(base + ["--out", "bad", "--T", given]) == code
     err = capsys.readouterr().err
     assert said in err and "sensors.T_ego_lidar" not in err, err
     assert not (tmp_path / "bad" / "bev.png").exists()
@@ -475,7 +475,7 @@ def test_bev_T_inline_json_text_is_read_as_json_before_any_file(tmp_path, capsys
     monkeypatch.chdir(tmp_path)
     _sweep().tofile("a.bin")
     base = ["bev", "a.bin", "--format", "kitti_bin", "-q"]
-    assert main(base + ["--out", "bad", "--T", given]) == 1
+    assert main(base + ["--out", "bad", "--T", given]) == 2  # inline text: a usage error (probe26)
     err = capsys.readouterr().err
     assert said in err and "no such file" not in err, err
     assert not (tmp_path / "bad" / "bev.png").exists()

@@ -100,8 +100,8 @@ def _stat_pictures(result) -> dict[str, np.ndarray]:
 
 def _check_arguments(args) -> None:
     """Check the arguments against the source: an InputError for a command-line mistake, which :func:`run`
-    reports as a usage error (exit 2). (A bad ``--T`` is said by :func:`_load_input`, exit 1 as before: it may
-    name a calibration file.)"""
+    reports as a usage error (exit 2). ``args.T`` becomes the matrix given as text, or the Path of the file that
+    holds it: what that file holds is data, read (and said, exit 1) by :func:`_load_input`."""
     from ..errors import InputError
 
     src = Path(args.source)
@@ -121,50 +121,65 @@ def _check_arguments(args) -> None:
     if args.history:  # it was ignored: a file is one sweep, with no sensors.lidar_history to accumulate
         raise InputError(f"--history {args.history} accumulates a dataset sample's sensors.lidar_history; "
                          f"{src.name} is one sweep", file=src)
+    if args.T is not None:
+        args.T = _T_argument(args)
 
 
-def _parse_T(args):
-    """The sensor -> ego matrix of ``--T`` (a point-cloud file's), or an InputError naming the option."""
+_T_TAKES = "--T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only that matrix"
+
+
+def _T_argument(args):
+    """The matrix of ``--T`` given as JSON text, or the Path of the file it names (read by :func:`_T_file`); an
+    InputError for a value that is neither, which :func:`run` reports as the usage error it is (exit 2)."""
     from ..errors import InputError
-    from .._io import json_loads
+    from .._io import empty_path_message, is_empty_path, json_loads, not_a_file
 
-    where = "--T"
-    taken = "--T takes a 4x4 matrix as JSON text ([[1, 0, 0, 0], ...]) or a JSON file holding only that matrix"
-
-    def parse(text: str):  # (the value, None), or (None, the JSON error)
-        try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
-            return json_loads(text), None
-        except json.JSONDecodeError as e:
-            return None, e
-        except RecursionError:
-            raise InputError(f"{where} is nested too deeply") from None
-
+    if is_empty_path(args.T):  # Path("") is the working folder
+        raise InputError(empty_path_message("--T"))
+    try:  # json_loads: a 400-digit integer reads as inf (named by the matrix check), not an OverflowError
+        return _T_matrix(json_loads(args.T), None)
+    except json.JSONDecodeError as e:
+        bad = e
+    except RecursionError:
+        raise InputError("--T is nested too deeply") from None
     # JSON text first, whatever it starts with: an inline {"T_ego_lidar": ...} (or 1) was "no such file"
-    value, bad = parse(args.T)
-    if bad is not None and not args.T.lstrip().startswith(("[", "{")):  # no JSON text: a file's name
-        if not Path(args.T).is_file():  # a mistyped file name was "not valid JSON: Expecting value"
-            looks_like_path = args.T.lower().endswith(".json") or "/" in args.T or "\\" in args.T
-            raise InputError(f"--T {args.T}: " + ("no such file" if looks_like_path else "not a JSON matrix "
-                                                  "and no such file") + f"; {taken}")
-        where = f"--T {args.T}"
-        try:
-            value, bad = parse(Path(args.T).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError) as e:
-            raise InputError(f"{where}: cannot read the file ({e})") from None
-    if bad is not None:
-        raise InputError(f"{where} is not valid JSON ({bad}); {taken}")
-    if isinstance(value, dict):  # a calibration record, {"T_ego_lidar": ...} or the like
-        keys = ", ".join(list(map(str, value))[:5]) or "none"
-        raise InputError(f"{where}: holds a JSON object (keys: {keys}), not a matrix; {taken}")
+    if args.T.lstrip().startswith(("[", "{")):
+        raise InputError(f"--T is not valid JSON ({bad}); {_T_TAKES}")
+    path = Path(args.T)
+    if not path.is_file():  # a mistyped file name was "not valid JSON: Expecting value"
+        looks_like_path = args.T.lower().endswith(".json") or "/" in args.T or "\\" in args.T or path.exists()
+        raise InputError(f"--T {args.T}: " + (not_a_file(path, "JSON file") if looks_like_path
+                                              else "not a JSON matrix and no such file") + f"; {_T_TAKES}")
+    return path
+
+
+def _T_file(path: Path):
+    """The matrix in the JSON file ``path`` that ``--T`` names; a file that holds none is bad input (exit 1), an
+    InputError naming the file (and the line of malformed JSON or a key given twice)."""
+    from .._io import SMALL_JSON_BYTES, load_json
+
+    return _T_matrix(load_json(path, what="JSON file of --T", max_bytes=SMALL_JSON_BYTES), path)
+
+
+def _T_matrix(value, file: Path | None):
+    """``value`` when it is a rigid 4x4 matrix, else an InputError naming ``file`` where the value is a file's,
+    else the option."""
+    from ..errors import InputError
     from ..geometry import rigid_transform_problem
 
-    # checked here, naming the option: the reader names the dataset's key (sensors.T_ego_lidar)
+    def bad(problem: str) -> InputError:
+        return InputError(f"{problem} (the file of --T)" if file is not None else f"--T: {problem}", file=file)
+
+    if isinstance(value, dict):  # a calibration record, {"T_ego_lidar": ...} or the like
+        keys = ", ".join(list(map(str, value))[:5]) or "none"
+        raise bad(f"holds a JSON object (keys: {keys}), not a matrix; {_T_TAKES}")
+    # checked here, naming the option or its file: the reader names the dataset's key (sensors.T_ego_lidar)
     try:
         problem = rigid_transform_problem(value)
     except (TypeError, ValueError):  # ragged rows, strings
         problem = "must be a finite 4x4 matrix of numbers"
     if problem:
-        raise InputError(f"{where}: {problem}")
+        raise bad(problem)
     return value
 
 
@@ -188,8 +203,8 @@ def _load_input(args):
     sensors = {"lidar": src.name}
     if args.format:
         sensors["lidar_format"] = args.format
-    if args.T:
-        sensors["T_ego_lidar"] = _parse_T(args)
+    if args.T is not None:
+        sensors["T_ego_lidar"] = _T_file(args.T) if isinstance(args.T, Path) else args.T  # see _check_arguments
     stem = src.name.split(".")[0]
     return SensorInput(sensors, {}, src.parent), stem
 

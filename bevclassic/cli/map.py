@@ -112,7 +112,7 @@ def run(args) -> int:
         _check_render_outputs(args)
     from ..raster import set_max_raster_mb
     from ..vector import rasterize, read_vector_map
-    from ..vector.rasterize import check_resolution, window_frame
+    from ..vector.rasterize import check_resolution, map_frame_holding, window_frame
 
     from ..errors import InputError
 
@@ -144,6 +144,8 @@ def run(args) -> int:
         return 0
     try:
         frame = window_frame(args.window if args.window else vmap.bounds, args.res, map_bounds=vmap.bounds)
+        if args.window is None:
+            frame = map_frame_holding(vmap, frame)
     except InputError as e:
         if args.window is None:  # the map's own bounds: the map is at fault
             raise

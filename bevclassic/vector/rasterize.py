@@ -35,7 +35,8 @@ from .model import AreaFeature, LineFeature, VectorMap
 if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
     from shapely.geometry import LineString, MultiLineString
 
-__all__ = ["rasterize", "map_frame_for", "window_frame", "check_resolution", "render_vector_query", "dashed"]
+__all__ = ["rasterize", "map_frame_for", "map_frame_holding", "window_frame", "check_resolution", "render_vector_query",
+           "dashed"]
 
 # drawing happens on a canvas padded by this many pixels, then cropped: OpenCV clips
 # lines to the image after rounding, which would nibble at lines ending on the border
@@ -65,6 +66,35 @@ def map_frame_for(bounds: Sequence[float], resolution: float, *, margin_m: float
         snap[3] = snap[1] + r
     # nanometre bounds: a saved map reads 10.3, not 10.300000000000001
     return MapFrame(tuple(round(v, 9) for v in snap), r)
+
+
+def map_frame_holding(vmap: VectorMap, frame: MapFrame) -> MapFrame:
+    """``frame`` (made from ``vmap``'s own bounds), grown by a pixel east or south where a line of the map runs
+    along that edge.
+
+    A pixel holds its west and north edges, not its east and south ones (so that a window's raster is the crop
+    of a larger one, and adjacent windows share no line), so a line lying on a frame's east or south edge is
+    drawn in the next frame's pixels. The frame of a whole map has no next frame: such a line (a stop line or
+    kerb on the map's extent) was drawn nowhere, where one on the west or north edge was. A line that crosses or
+    ends on the edge keeps its pixels inside and does not grow the frame: only one with more than half a pixel of
+    its length on the edge does."""
+    import shapely
+
+    x0, y0, x1, y1 = frame.bounds
+    r = frame.resolution
+    near = r / 16  # DRAW_SHIFT's fixed point: a vertex closer than this to the edge is drawn on it
+    beyond = max(r, 1.0) * 1e6
+    east = shapely.box(x1 - near, y0 - beyond, x1 + beyond, y1 + beyond)
+    south = shapely.box(x0 - beyond, y0 - beyond, x1 + beyond, y0 + near)
+
+    def along(strip) -> bool:
+        return any(isinstance(f, LineFeature) and f.geometry.intersection(strip).length > r / 2
+                   for f in vmap.query(strip.bounds))
+
+    grow_x, grow_y = along(east), along(south)
+    if not (grow_x or grow_y):
+        return frame
+    return MapFrame((x0, round(y0 - r, 9) if grow_y else y0, round(x1 + r, 9) if grow_x else x1, y1), r)
 
 
 def check_resolution(resolution, *, key: str = "--res") -> float:

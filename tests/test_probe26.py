@@ -1,0 +1,144 @@
+"""Session 26, probe26: a demanding user's findings, each with the test that failed before its fix."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bevclassic.cli import main as cli_main
+from bevclassic.errors import ConfigError, DatasetError, InputError
+
+
+# --- a JSON object naming a key twice is refused, at that key's line ---------------------------------------
+def _dataset_with_sidecar(root, sidecar_text: str):
+    from bevclassic.dataset import DatasetWriter
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import CLASSES, MapRaster
+
+    frame = MapFrame((0.0, 0.0, 100.0, 100.0), 0.5)
+    with DatasetWriter(root, classes=CLASSES) as w:
+        w.add_map("town", MapRaster(np.zeros((len(CLASSES), 200, 200), bool), CLASSES, frame))
+    (root / "maps" / "town.json").write_text(sidecar_text)
+
+
+def test_a_sidecar_naming_resolution_twice_is_refused_at_the_second(tmp_path):
+    """The sidecar said resolution_m 0.5, then 1.0: read as 1.0 (Python keeps the last; other readers the first),
+    a 200 px map of 100 m refused as 200 m of bounds, or worse accepted at the wrong scale, without a word."""
+    from bevclassic.dataset import Dataset
+
+    _dataset_with_sidecar(tmp_path / "ds", '{"resolution_m": 0.5,\n "bounds": [0, 0, 100, 100],\n'
+                                           ' "resolution_m": 1.0}\n')
+    with pytest.raises(DatasetError) as e:
+        Dataset(tmp_path / "ds").map_frame("maps/town.png")
+    assert e.value.file.endswith("town.json") and e.value.line == 3 and e.value.key == "resolution_m"
+    assert "given twice" in str(e.value)
+
+
+def test_a_samples_line_naming_a_key_twice_is_refused_with_its_line(tmp_path):
+    from bevclassic._io import read_jsonl
+
+    p = tmp_path / "samples.jsonl"
+    p.write_text('{"id": "a", "pose": {"x": 1, "y": 2, "yaw": 0}}\n'
+                 '{"id": "b", "pose": {"x": 1, "y": 2, "x": 5, "yaw": 0}}\n')
+    with pytest.raises(DatasetError) as e:
+        list(read_jsonl(p))
+    assert e.value.line == 2 and e.value.key == "x" and "column 38" in str(e.value)
+
+
+@pytest.mark.parametrize("text, key, pos", [
+    ('{"a": 1, "a": 1}', "a", 9),  # equal values: still two readings of one file
+    ('[{"x": {"y": 1}}, {"z" : 1 , "q": [1, {"a": 2}],  "z": 2}]', "z", 50),
+    ('{"a": {"a": 1, "b": 2, "b": 3}}', "b", 23),  # the inner object's, not the outer "a"
+])
+def test_json_loads_names_the_repeated_key_where_it_is(text, key, pos):
+    from bevclassic._io import DuplicateKeyError, json_loads
+
+    with pytest.raises(DuplicateKeyError) as e:
+        json_loads(text)
+    assert e.value.duplicate_key == key and e.value.pos == pos and text[pos:].startswith(f'"{key}"')
+    assert json_loads('{"a": {"b": 1, "c": {"b": 2}}, "b": 3}') == {"a": {"b": 1, "c": {"b": 2}}, "b": 3}
+
+
+def test_a_set_value_naming_a_key_twice_is_a_usage_error_not_a_string():
+    """`--set retriever.options.channels={"divider": 1, "divider": 5}` was taken as the text of the value (its
+    JSON 'malformed'), then refused as a string, or read with the last value by the settings files."""
+    from bevclassic.config import parse_overrides
+
+    with pytest.raises(ConfigError, match=r"override retriever.options.channels: key 'divider' given twice"):
+        parse_overrides(['retriever.options.channels={"divider": 1, "divider": 5}'])
+
+
+# --- a whole-map render draws a line lying on the map's east or south edge --------------------------------
+def _edge_map(path):
+    def line(name, cls, pts):
+        return {"type": "Feature", "properties": {"layer": cls, "id": name},
+                "geometry": {"type": "LineString", "coordinates": pts}}
+
+    road = {"type": "Feature", "properties": {"layer": "drivable_area", "id": "road"},
+            "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [100, 0], [100, 100], [0, 100], [0, 0]]]}}
+    feats = [road, line("west", "stop_line", [[0, 40], [0, 60]]), line("east", "stop_line", [[100, 40], [100, 60]]),
+             line("north", "divider", [[40, 100], [60, 100]]), line("south", "divider", [[40, 0], [60, 0]])]
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+
+
+def test_a_whole_map_render_draws_the_lines_on_its_east_and_south_edges(tmp_path):
+    """The stop line along x = 100 and the divider along y = 0 (the map's tight bounds) were drawn nowhere,
+    those along x = 0 and y = 100 were: a pixel holds its west and north edges only."""
+    import cv2
+
+    from bevclassic.raster import CLASSES
+
+    _edge_map(tmp_path / "e.geojson")
+    assert cli_main(["map", "render", str(tmp_path / "e.geojson"), "--out", str(tmp_path / "e.png")]) == 0
+    bits = cv2.imread(str(tmp_path / "e.png"), cv2.IMREAD_UNCHANGED)
+    side = json.loads((tmp_path / "e.json").read_text())
+    assert side["bounds"] == [0.0, -0.5, 100.5, 100.0] and bits.shape == (201, 201)
+    stop = (bits >> CLASSES.index("stop_line")) & 1
+    divider = (bits >> CLASSES.index("divider")) & 1
+    assert stop[:, 0].sum() == 41 and stop[:, 200].sum() == 41 and stop.sum() == 82
+    assert divider[0].sum() == 41 and divider[200].sum() == 41 and divider.sum() == 82
+    assert ((bits & 1) > 0).sum() == 200 * 200  # the road's pixels (centres inside) as before
+
+
+def test_a_window_render_is_the_crop_of_a_larger_one_and_a_line_crossing_the_edge_grows_nothing(tmp_path):
+    """The half-open pixels stay for windows: a window's raster is the crop of a larger render (the line on
+    x = 100 is the window east of it's, once), and a map whose lines only cross its edges (the demo town's
+    dividers end on x = 600 and y = 0) keeps its frame."""
+    from bevclassic.vector.geojson import read_geojson
+    from bevclassic.vector.rasterize import map_frame_for, map_frame_holding, rasterize, window_frame
+
+    _edge_map(tmp_path / "e.geojson")
+    vmap = read_geojson(tmp_path / "e.geojson")
+    big = rasterize(vmap, window_frame((0, 0, 200, 100), 0.5)).layers
+    for win, cols in (((0, 0, 100, 100), slice(0, 200)), ((100, 0, 200, 100), slice(200, 400))):
+        assert np.array_equal(rasterize(vmap, window_frame(win, 0.5)).layers, big[:, :, cols])
+    demo = read_geojson("maps/demo_town.geojson")
+    frame = map_frame_for(demo.bounds, 0.5)
+    assert map_frame_holding(demo, frame) == frame
+
+
+# --- bev --T: a bad value is a usage error (2), a bad file's content bad data (1) naming the file ----------
+@pytest.mark.parametrize("given, code, said", [
+    ("[[1, 0], [0, 1]]", 2, "--T: must be a finite 4x4 matrix, got shape (2, 2)"),
+    ("[[1, 0, 0", 2, "--T is not valid JSON"),
+    ("nofile.json", 2, "--T nofile.json: JSON file not found"),
+    ("", 2, "--T: an empty path"),
+    ("sub", 2, "--T sub: is a folder, not a JSON file"),  # was "not a JSON matrix and no such file"
+    ("three.json", 1, "three.json: must be a finite 4x4 matrix, got shape (3, 4) (the file of --T)"),
+    ("torn.json", 1, "torn.json:2: malformed JSON"),  # the line: was "(... line 2 column 1 (char 8))" of --T
+    ("twice.json", 1, "twice.json:5, key 'a': given twice"),
+])
+def test_bev_T_a_bad_value_is_a_usage_error_and_a_bad_file_names_itself(tmp_path, monkeypatch, capsys, given,
+                                                                           code, said):
+    monkeypatch.chdir(tmp_path)
+    rng = np.random.default_rng(0)
+    np.save("c.npy", np.c_[rng.uniform(-30, 30, (4000, 2)), np.full(4000, -1.8)].astype(np.float32))
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "three.json").write_text(json.dumps(np.eye(4)[:3].tolist()))
+    (tmp_path / "torn.json").write_text("[[1, 0, 0,\n")
+    (tmp_path / "twice.json").write_text("[[1, 0, 0, 0],\n[0, 1, 0, 0],\n[0, 0, 1, 0],\n[0, 0, 0, 1],\n"
+                                         '{"a": 1, "a": 2}]')
+    assert cli_main(["bev", "c.npy", "--out", "b", "-q", "--T", given]) == code
+    assert said in capsys.readouterr().err
+    assert not (tmp_path / "b" / "bev.png").exists()
