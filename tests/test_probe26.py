@@ -142,3 +142,46 @@ def test_bev_T_a_bad_value_is_a_usage_error_and_a_bad_file_names_itself(tmp_path
     assert cli_main(["bev", "c.npy", "--out", "b", "-q", "--T", given]) == code
     assert said in capsys.readouterr().err
     assert not (tmp_path / "b" / "bev.png").exists()
+
+
+# --- an OSM XML whose ways come before their nodes (Overpass' `out; >; out skel`) is read, not refused -------
+def _osm_elements():
+    """(nodes, ways and a multipolygon relation) of a street, a parking lot (a closed way) and a pedestrian
+    square (a relation of two ways), as OSM XML text."""
+    pts = {1: (60.170, 24.940), 2: (60.170, 24.946), 3: (60.1703, 24.9412), 4: (60.1703, 24.9418),
+           5: (60.1708, 24.9418), 6: (60.1708, 24.9412), 7: (60.1690, 24.942), 8: (60.1690, 24.944),
+           9: (60.1695, 24.944), 10: (60.1695, 24.942)}
+    nodes = "".join(f"  <node id='{i}' lat='{la}' lon='{lo}' version='1'/>\n" for i, (la, lo) in pts.items())
+
+    def way(wid, refs, tags):
+        return (f"  <way id='{wid}' version='1'>\n" + "".join(f"    <nd ref='{r}'/>\n" for r in refs)
+                + "".join(f"    <tag k='{k}' v='{v}'/>\n" for k, v in tags) + "  </way>\n")
+
+    ways = (way(20, (1, 2), [("highway", "residential")]) + way(21, (3, 4, 5, 6, 3), [("amenity", "parking")])
+            + way(22, (7, 8, 9), []) + way(23, (9, 10, 7), []))
+    rel = ("  <relation id='30' version='1'>\n    <member type='way' ref='22' role='outer'/>\n"
+           "    <member type='way' ref='23' role='outer'/>\n    <tag k='type' v='multipolygon'/>\n"
+           "    <tag k='highway' v='pedestrian'/>\n    <tag k='area' v='yes'/>\n  </relation>\n")
+    return nodes, ways, rel
+
+
+@pytest.mark.parametrize("suffix", [".osm", ".osm.gz"])
+def test_an_osm_xml_with_its_nodes_last_reads_as_the_sorted_one(tmp_path, suffix):
+    """It was refused ("node 1 comes after a way ... `osmium sort`", osmium-tool not being a dependency): a first
+    pass of the nodes fills libosmium's location index, and the file reads feature for feature as the sorted one,
+    the closed way's and the relation's areas too."""
+    import gzip
+
+    from bevclassic.vector import read_vector_map
+
+    nodes, ways, rel = _osm_elements()
+    head, tail = "<?xml version='1.0'?>\n<osm version='0.6' generator='Overpass API'>\n", "</osm>\n"
+    opener = gzip.open if suffix == ".osm.gz" else open
+    for name, body in (("sorted", nodes + ways + rel), ("overpass", ways + rel + nodes)):
+        with opener(tmp_path / f"{name}{suffix}", "wt") as f:
+            f.write(head + body + tail)
+    a = read_vector_map(tmp_path / f"sorted{suffix}", "osm")
+    b = read_vector_map(tmp_path / f"overpass{suffix}", "osm")
+    assert a.count()["drivable_area"] >= 1 and a.count()["carpark_area"] == 1 and a.area("walkway").area > 1000
+    assert [(f.id, f.cls) for f in a.features] == [(f.id, f.cls) for f in b.features]
+    assert all(f.geometry.equals(g.geometry) for f, g in zip(a.features, b.features)) and a.notes == b.notes

@@ -52,12 +52,10 @@ def test_osm_ways_in_tunnels_are_left_off_the_surface_map_and_counted(tmp_path):
     assert "highway=footway ways below the surface" in notes, notes
 
 
-def test_an_osm_xml_with_ways_before_their_nodes_is_refused_naming_the_first_late_node(tmp_path):
-    """Overpass' ``out; >; out skel`` writes the ways first; libosmium then locates none of their nodes, and the
-    map read as "no roads ... (is it an OSM extract?)". The same elements nodes first read as a map."""
-    import pytest
-
-    from bevclassic.errors import InputError
+def test_an_osm_xml_with_ways_before_their_nodes_reads_as_the_same_elements_nodes_first(tmp_path):
+    """Overpass' ``out; >; out skel`` writes the ways first; libosmium then located none of their nodes, and the
+    map read as "no roads ... (is it an OSM extract?)"; session 25 refused it naming the first late node and
+    `osmium sort`. probe26: a first pass of the nodes fills the location index, and it reads as the sorted file."""
     from bevclassic.vector import read_vector_map
 
     nodes = "".join(f"  <node id='{i}' lat='{la}' lon='{lo}' version='1'/>\n" for i, la, lo in
@@ -67,11 +65,8 @@ def test_an_osm_xml_with_ways_before_their_nodes_is_refused_naming_the_first_lat
     head = "<?xml version='1.0'?>\n<osm version='0.6' generator='Overpass API'>\n"
     (tmp_path / "sorted.osm").write_text(head + nodes + way + "</osm>\n")
     (tmp_path / "overpass.osm").write_text(head + way + nodes + "</osm>\n")
-    assert not read_vector_map(tmp_path / "sorted.osm", "osm").area("drivable_area").is_empty
-    with pytest.raises(InputError) as e:
-        read_vector_map(tmp_path / "overpass.osm", "osm")
-    msg = str(e.value)
-    assert "overpass.osm:10:" in msg and "node 1 comes after a way" in msg and "osmium sort" in msg, msg
+    road = read_vector_map(tmp_path / "sorted.osm", "osm").area("drivable_area")
+    assert road.area > 4000 and read_vector_map(tmp_path / "overpass.osm", "osm").area("drivable_area").equals(road)
 
 
 def _london(tmp_path):

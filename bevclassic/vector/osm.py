@@ -81,7 +81,9 @@ counted.
 Memory: pyosmium streams the file; node locations live in its C++ location index
 (``node_index``, default ``flex_mem``: sparse for extracts, dense for planet-size
 files; ``dense_file_array,PATH`` keeps them on disk), never as Python objects; Python
-holds only the coordinates of the ways and areas that are drawn, as numpy arrays.
+holds only the coordinates of the ways and areas that are drawn, as numpy arrays. An XML whose ways come
+before their nodes (Overpass' ``out; >; out skel``) is read with one more pass, of its nodes alone, into the
+same index first: libosmium locates a way's nodes only from those read before it.
 """
 from __future__ import annotations
 
@@ -140,18 +142,19 @@ _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
 _EXPONENT_COORD = re.compile(rb"\b(lat|lon)\s*=\s*[\"']([-+.\d]*[eE][-+]?\d*)[\"']")
 
 
-def _editor_deleted(path: Path, xml: Path) -> dict[str, set[int]]:
-    """Ids of the elements an editor marked deleted in an ``.osm`` XML, plain or compressed (JOSM saves a
-    deletion not yet uploaded as ``action='delete'``, the element still in the file with its nodes and tags;
-    libosmium does not read that attribute). Streams the file ``xml`` (``path`` or its decompressed copy,
-    :func:`_readable_xml`); a ``.pbf`` holds no such marks. The same pass refuses a coordinate written with an
-    exponent that is out of range (:data:`_EXPONENT_COORD`), naming ``path`` and the line (a ``.pbf`` stores
-    whole numbers), and a node after a way (:func:`_check_nodes_first`)."""
+def _scan_xml(path: Path, xml: Path) -> tuple[dict[str, set[int]], bool]:
+    """(the ids of the elements an editor marked deleted, whether a node comes after a way) of an ``.osm`` XML,
+    plain or compressed. JOSM saves a deletion not yet uploaded as ``action='delete'``, the element still in the
+    file with its nodes and tags; libosmium does not read that attribute. Overpass' ``out; >; out skel`` writes
+    the ways before their nodes (:func:`_node_after_way`). Streams the file ``xml`` (``path`` or its decompressed
+    copy, :func:`_readable_xml`); a ``.pbf`` holds no such marks. The same pass refuses a coordinate written with
+    an exponent that is out of range (:data:`_EXPONENT_COORD`), naming ``path`` and the line (a ``.pbf`` stores
+    whole numbers)."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
     opener = _xml_opener(xml)
     if opener is None:
-        return out
-    seen_way = False
+        return out, False
+    seen_way = late_node = False
     try:
         # a tag cut by a window's edge is found whole in the next (the windows overlap by 4 KiB); one
         # found twice is one id
@@ -162,33 +165,24 @@ def _editor_deleted(path: Path, xml: Path) -> dict[str, set[int]]:
                     out[m.group(1).decode()].add(int(i.group(1)))
             for m in (_EXPONENT_COORD.finditer(text) if _digit_then_e(text) else ()):
                 _check_exponent(path, xml, m.group(1).decode(), m.group(2).decode())
-            seen_way = _check_nodes_first(path, xml, text, seen_way)
+            if not late_node:
+                seen_way, late_node = _node_after_way(text, seen_way)
     except (OSError, EOFError, ValueError) as e:
         if opener is open or isinstance(e, InputError):
             raise
         # a compressed file cut short or not compressed at all: libosmium's own message names it (zlib
         # even reads plain XML behind a .gz name, which Python's gzip refuses)
-    return out
+    return out, late_node
 
 
-def _check_nodes_first(path: Path, xml: Path, text: bytes, seen_way: bool) -> bool:
-    """Refuse an XML whose nodes do not all come before its ways (Overpass' ``out; >; out skel`` writes the ways
-    first): libosmium locates a way's nodes only from nodes read before it, and every way node it had not met read
-    as "outside the extract", the map drawn without those ways or refused as holding no roads. ``text``: the next
-    window of :func:`byte_windows` (overlapping the one before, so only a node after a way *in this window*, or any
-    node once a way was seen in an earlier window and none in this one, is out of order). Returns ``seen_way``."""
+def _node_after_way(text: bytes, seen_way: bool) -> tuple[bool, bool]:
+    """(``seen_way``, whether a node comes after a way) after ``text``, the next window of :func:`byte_windows`
+    (overlapping the one before, so only a node after a way *in this window*, or any node once a way was seen in
+    an earlier window and none in this one, is out of order)."""
     w = text.find(b"<way")
     if w < 0 and not seen_way:
-        return False
-    n = text.find(b"<node", max(w, 0))
-    if n >= 0:
-        i = _ID_ATTR.search(text, n, n + 400)
-        nid = i.group(1).decode() if i else None
-        raise InputError(f"node {nid} comes after a way: libosmium locates a way's nodes only from nodes before it "
-                         f"(sort the file, e.g. `osmium sort {path.name} -o sorted.osm` with osmium-tool, or ask "
-                         f"Overpass for `(...; >;); out body;`, which writes the nodes first)", file=path,
-                         line=_line_of(xml, "node", nid) if nid else None)
-    return True
+        return False, False
+    return True, text.find(b"<node", max(w, 0)) >= 0
 
 
 @contextlib.contextmanager
@@ -426,9 +420,15 @@ def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_
     roads, walks, crossings_w, areas, special = osm.roads, osm.walks, osm.crossings, osm.areas, osm.special
     wkb = osmium.geom.WKBFactory()
     keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
-    gone = _editor_deleted(path, xml)
+    gone, nodes_late = _scan_xml(path, xml)
     try:
-        fp = (osmium.FileProcessor(_osmium_file(osmium, xml)).with_locations(node_index)
+        locations = osmium.index.create_map(node_index)
+        if nodes_late:
+            # libosmium locates a way's nodes only from the nodes read before it: a first pass of the nodes
+            # alone fills the location index the elements' pass then reads (the memory of one index, as ever)
+            osmium.apply(osmium.io.Reader(_osmium_file(osmium, xml), osmium.osm.NODE),
+                         osmium.NodeLocationsForWays(locations))
+        fp = (osmium.FileProcessor(_osmium_file(osmium, xml)).with_locations(locations)
               .with_areas(osmium.filter.KeyFilter("amenity", "parking", "highway"))
               .with_filter(osmium.filter.KeyFilter(*keys)))
         for o in fp:
