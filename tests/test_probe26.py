@@ -185,3 +185,94 @@ def test_an_osm_xml_with_its_nodes_last_reads_as_the_sorted_one(tmp_path, suffix
     assert a.count()["drivable_area"] >= 1 and a.count()["carpark_area"] == 1 and a.area("walkway").area > 1000
     assert [(f.id, f.cls) for f in a.features] == [(f.id, f.cls) for f in b.features]
     assert all(f.geometry.equals(g.geometry) for f, g in zip(a.features, b.features)) and a.notes == b.notes
+
+
+# --- eval's remarks are written above its progress bar, not on its line ----------------------------------
+def test_an_eval_remark_starts_its_own_line_under_the_progress_bar(tmp_path, capsys):
+    """`--set frames=2` on samples without history: "localizing: 100%|...| 1/1 [00:03<00:00, 3.1s/sample]bevclassic
+    eval: frames=2, but 1 of 1 sample(s) ..." (the remark ran on after the bar's text on one line)."""
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--town-size", "800",
+                     "-q"]) == 0
+    capsys.readouterr()
+    assert cli_main(["eval", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--set", "frames=2",
+                     "--no-plots"]) == 0
+    err = capsys.readouterr().err
+    assert "bevclassic eval: frames=2, but 1 of 1 sample(s)" in err
+    assert "]bevclassic eval" not in err and "localizing" in err, err
+
+
+# --- validate: a key the format does not have but that looks like one it has is said ------------------------
+def test_validate_names_a_key_that_looks_like_one_of_the_format(tmp_path, capsys):
+    """`query_vaild` (the query then read as observed everywhere), `"Night": true` (the sample read as daytime:
+    the day tables, the day split) and `T_ego_Lidar` (the sweep mounted at the ego origin) were "valid", no word:
+    the format ignores unknown keys. Another tool's key (scene_token) is still not said."""
+    from bevclassic.dataset import DatasetWriter
+    from bevclassic.dataset.validate import validate_dataset
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import CLASSES, MapRaster
+
+    root = tmp_path / "ds"
+    frame = MapFrame((0.0, 0.0, 100.0, 100.0), 0.5)
+    with DatasetWriter(root, classes=CLASSES) as w:
+        w.add_map("town", MapRaster(np.zeros((len(CLASSES), 200, 200), bool), CLASSES, frame))
+        for i in range(3):
+            w.add_sample({"id": f"s{i}", "map": "maps/town.png", "pose": {"x": 50.0, "y": 50.0, "yaw": 0.0},
+                          "sensors": {"lidar": "a.npy", "lidar_format": "npy"}})
+    lines = [json.loads(t) for t in (root / "samples.jsonl").read_text().splitlines()]
+    lines[0]["query_vaild"] = "queries/a_valid.png"
+    lines[1]["context"] = lines[2]["context"] = {"Night": True}
+    lines[2]["sensors"]["T_ego_Lidar"] = np.eye(4).tolist()
+    lines[2]["scene_token"] = "abc"
+    (root / "samples.jsonl").write_text("".join(json.dumps(t) + "\n" for t in lines))
+    _, errors, summary = validate_dataset(root, deep=False)
+    warnings = summary["warnings"]
+    assert not errors and len(warnings) == 3, warnings
+    assert "samples.jsonl:1, key 'query_vaild': is no key of the format, which ignores it: did you mean " \
+           "'query_valid'?" in warnings[0]
+    assert "samples.jsonl:2, key 'context.Night'" in warnings[1] and "'night'? (and 1 more line)" in warnings[1]
+    assert "samples.jsonl:3, key 'sensors.T_ego_Lidar'" in warnings[2] and "'T_ego_lidar'" in warnings[2]
+
+
+def test_validate_says_a_history_listed_newest_first(tmp_path):
+    """History frames 5, 10 and 15 m back listed nearest first were valid without a word; the localizer fuses the
+    list's last frames (frames - 1, a lidar's max_history), so frames=2 fused the one 15 m back. Listed oldest
+    first, or with odometry that does not grow (a vehicle at rest), nothing is said."""
+    from bevclassic.dataset import DatasetWriter
+    from bevclassic.dataset.validate import validate_dataset
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import CLASSES, MapRaster
+
+    root = tmp_path / "ds"
+    frame = MapFrame((0.0, 0.0, 100.0, 100.0), 0.5)
+
+    def rel(x):
+        return {"x": x, "y": 0.0, "yaw": 0.0}
+
+    sweeps = [{"lidar": f"s{i}.npy", "lidar_format": "npy", "rel_pose": rel(-5.0 * i)} for i in (1, 2, 3)]
+    orders = {"newest_first": sweeps, "oldest_first": sweeps[::-1],
+              "at_rest": [dict(r, rel_pose=rel(0.0)) for r in sweeps]}
+    with DatasetWriter(root, classes=CLASSES) as w:
+        w.add_map("town", MapRaster(np.zeros((len(CLASSES), 200, 200), bool), CLASSES, frame))
+        for name, hist in orders.items():
+            w.add_sample({"id": name, "map": "maps/town.png", "pose": {"x": 50.0, "y": 50.0, "yaw": 0.0},
+                          "sensors": {"lidar": "a.npy", "lidar_format": "npy", "lidar_history": hist}})
+    _, errors, summary = validate_dataset(root, deep=False)
+    assert not errors and len(summary["warnings"]) == 1, summary["warnings"]
+    said = summary["warnings"][0]
+    assert "samples.jsonl:1, key 'sensors.lidar_history': each frame is farther from now than the one before it " \
+           "(5, 10, 15 m): newest first?" in said, said
+
+
+# --- synth: a window or town size that is no size is a usage error naming the option ----------------------
+@pytest.mark.parametrize("args, said", [
+    (["--window", "nan"], "--window must be a positive number of metres, got nan"),  # a ValueError traceback
+    (["--window", "450.3"], "--window 450.3 m is not a whole number of the town's 0.5 m pixels"),  # traceback
+    (["--window", "inf"], "--window must be a positive number of metres, got inf"),
+    (["--town-size", "800.3"], "--town-size 800.3 m is not a whole number"),  # was "x extent 800.3 m is ..."
+    (["--town-size", "1e9"], "--town-size: must be between 100 and 20000 metres"),  # was "size_m must be ..."
+    (["--town-size", "-5"], "--town-size must be a positive number of metres, got -5"),
+])
+def test_synth_a_bad_window_or_town_size_is_a_usage_error_naming_the_option(tmp_path, capsys, args, said):
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "-q"] + args) == 2
+    assert said in capsys.readouterr().err
+    assert not (tmp_path / "d" / "samples.jsonl").exists()

@@ -82,10 +82,13 @@ def run(args) -> int:
         if not args.quiet:
             print(text, file=sys.stderr)
 
-    def remark(text: str) -> None:  # worth seeing even with --quiet
-        print(f"bevclassic eval: {text}", file=sys.stderr)
-
     bar = {}
+
+    def remark(text: str) -> None:  # worth seeing even with --quiet
+        if "bar" in bar:  # above the progress bar: printed on its line, it ran on after "4/4 [00:04<00:00, ...]"
+            bar["bar"].write(f"bevclassic eval: {text}", file=sys.stderr)
+        else:
+            print(f"bevclassic eval: {text}", file=sys.stderr)
 
     def on_start(todo, done):
         if done:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -84,6 +85,16 @@ def run(args) -> int:
         DatasetWriter.check_target(out, overwrite=args.overwrite)
     except FileExistsError as e:
         return failed(args, str(e), 2)
+    from ..geometry import EgoFrame
+
+    for flag, metres in (("--town-size", args.town_size), ("--window", args.window)):
+        # nan passed every comparison below, and nan, inf or 450.3 m was a traceback from the window sampler
+        if not (math.isfinite(metres) and metres > 0):
+            return failed(args, f"{flag} must be a positive number of metres, got {metres:g}", 2)
+        try:
+            EgoFrame.square(metres, 0.5)
+        except ValueError:
+            return failed(args, f"{flag} {metres:g} m is not a whole number of the town's 0.5 m pixels", 2)
     if args.window > args.town_size:
         return failed(args, f"--window {args.window:g} m is larger than --town-size "
                       f"{args.town_size:g} m", 2)
@@ -95,8 +106,8 @@ def run(args) -> int:
     t0 = time.perf_counter()
     try:
         town = make_town(args.seed, size_m=args.town_size, style=args.style)
-    except ValueError as e:
-        return failed(args, str(e), 2)
+    except ValueError as e:  # "size_m must be between 100 and 20000 metres": the option's name, not the argument's
+        return failed(args, f"--town-size: {e}".replace("size_m must", "must"), 2)
     t_town = time.perf_counter() - t0
     if args.verbose:
         print(f"town: {len(town.roads)} roads, {args.town_size:g} m, {args.style}, built in {t_town:.1f} s",

@@ -81,6 +81,11 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 if far:
                     warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
                                                      key=f"sensors.lidar_history[{j}].rel_pose")))
+            for key, rels in (("history", [h.rel_pose for h in s.history]),
+                              ("sensors.lidar_history", _sweep_rel_poses(s))):
+                odd = _newest_first(rels)
+                if odd:
+                    warnings.append(str(DatasetError(odd, file=samples_path, line=s.line, key=key)))
             for key, yaw in _yaws(s):
                 if abs(yaw) > 2 * math.pi + 1e-9:  # legal, but a heading in degrees (90) reads as 14 turns + 1.7 rad
                     warnings.append(str(DatasetError(
@@ -119,6 +124,8 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                                                                  line=s.line, key=f"sensors.cameras[{j}].{field}")))
         except (DatasetError, InputError) as e:
             errors.append(str(e))
+    if ds.samples:
+        warnings.extend(_look_alike_keys(samples_path))
     for m, (e, n) in bad_maps.items():
         errors.append(f"{e} (map {m!r}, used by {n} sample{'s' if n != 1 else ''})")
     for m, (e, n) in bad_bounds.items():
@@ -170,6 +177,31 @@ def _sweep_out_of_reach(rec) -> str | None:
             f"the earlier ego pose in the current ego frame, not a world pose")
 
 
+def _sweep_rel_poses(s: Sample) -> list:
+    """The ``(x, y)`` of each ``sensors.lidar_history`` entry's rel_pose, in order; [] when one has none (ICP
+    places it) or one the reader refuses."""
+    out = []
+    for rec in (s.sensors or {}).get("lidar_history") or []:
+        rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
+        if not isinstance(rel, Mapping) or not all(is_finite_number(rel.get(k)) for k in ("x", "y")):
+            return []
+        out.append((float(rel["x"]), float(rel["y"])))
+    return out
+
+
+def _newest_first(rels) -> str | None:
+    """Why earlier frames (rel_poses, or their (x, y)) look listed newest first, or None. The format lists them
+    oldest first and the localizer fuses the most recent ones, the list's last (``frames`` - 1, a lidar's
+    ``max_history``): listed the other way round, frames=2 fused the frame farthest back. Said when each frame is
+    farther from now than the one before it, by more than a metre in all."""
+    d = [math.hypot(*(r if isinstance(r, tuple) else (r.x, r.y))) for r in rels]
+    if len(d) < 2 or d[-1] - d[0] <= 1.0 or any(b <= a for a, b in zip(d, d[1:])):
+        return None
+    shown = ", ".join(f"{v:.3g}" for v in d[:4]) + (", ..." if len(d) > 4 else "")
+    return (f"each frame is farther from now than the one before it ({shown} m): newest first? The format lists "
+            f"earlier frames oldest first, and the most recent ones (the last) are the ones fused")
+
+
 def _yaws(s: Sample) -> list[tuple[str, float]]:
     """(key, yaw) of every heading a sample gives: its pose, its history's and its lidar history's rel_pose."""
     out = [("pose.yaw", s.pose.yaw)] if s.pose is not None else []
@@ -178,4 +210,60 @@ def _yaws(s: Sample) -> list[tuple[str, float]]:
         rel = rec.get("rel_pose") if isinstance(rec, Mapping) else None
         if isinstance(rel, Mapping) and is_finite_number(rel.get("yaw")):
             out.append((f"sensors.lidar_history[{j}].rel_pose.yaw", float(rel["yaw"])))
+    return out
+
+
+_POSE = ("x", "y", "yaw")
+#: the keys the reader reads at each level of a sample line (``[]``: each entry of a list)
+_SAMPLE_KEYS = {
+    "": ("id", "map", "window", "pose", "query", "query_resolution_m", "history", "context", "sensors",
+         "query_valid"),
+    "pose": _POSE, "history[]": ("query", "rel_pose", "query_valid"), "history[].rel_pose": _POSE,
+    "context": ("night", "rain"),
+    "sensors": ("lidar", "lidar_format", "T_ego_lidar", "cameras", "lidar_history"),
+    "sensors.cameras[]": ("name", "image", "K", "T_ego_cam"),
+    "sensors.lidar_history[]": ("lidar", "lidar_format", "T_ego_lidar", "rel_pose"),
+    "sensors.lidar_history[].rel_pose": _POSE,
+}
+
+
+def _look_alike_keys(samples_path: Path) -> list[str]:
+    """Warnings for keys of samples.jsonl that the format does not have but that look like one it has
+    (``query_vaild``, ``Night``, ``T_ego_Lidar``): the format ignores unknown keys, so the query read as observed
+    everywhere, the sample as daytime, the sweep as mounted at the ego origin, without a word. One warning per
+    key and place, with the number of lines and the first; other unknown keys (another tool's) are not said."""
+    import difflib
+
+    from .._io import read_jsonl
+
+    found: dict[tuple[str, str], list] = {}  # (where, key) -> [first line, lines, the key it looks like]
+    likes: dict[tuple[str, str], str | None] = {}
+
+    def walk(obj, where: str, line: int) -> None:
+        known = _SAMPLE_KEYS.get(where)
+        if known is None or not isinstance(obj, Mapping):
+            return
+        for k, v in obj.items():
+            if k in known:
+                inner = f"{where}.{k}" if where else k
+                for item in (v if isinstance(v, list) else ()):
+                    walk(item, inner + "[]", line)
+                walk(v, inner, line)
+                continue
+            if (where, k) not in likes:  # once per key and place: another tool's key is on every line
+                like = next((c for c in known if c.lower() == k.lower()), None)
+                likes[where, k] = like or next(iter(difflib.get_close_matches(k, known, n=1, cutoff=0.8)), None)
+            like = likes[where, k]
+            if like is not None:
+                entry = found.setdefault((where, k), [line, 0, like])
+                entry[1] += 1
+
+    for line, obj in read_jsonl(samples_path):
+        walk(obj, "", line)
+    out = []
+    for (where, k), (line, n, like) in found.items():
+        lines = f" (and {n - 1} more line{'s' if n > 2 else ''})" if n > 1 else ""
+        key = f"{where.replace('[]', '[...]')}.{k}" if where else k
+        out.append(str(DatasetError(f"is no key of the format, which ignores it: did you mean {like!r}?{lines}",
+                                    file=samples_path, line=line, key=key)))
     return out
