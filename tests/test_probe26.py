@@ -276,3 +276,28 @@ def test_synth_a_bad_window_or_town_size_is_a_usage_error_naming_the_option(tmp_
     assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "-q"] + args) == 2
     assert said in capsys.readouterr().err
     assert not (tmp_path / "d" / "samples.jsonl").exists()
+
+
+def test_validate_says_every_earlier_frame_lies_ahead_inverted_odometry(tmp_path):
+    """History frames written with the inverse odometry (the current pose in the earlier frame: 5, 10, 15 m ahead)
+    were valid without a word; fused, 4 samples of `synth --frames 4` were 8 m off at p_2m >= 0.9. Frames behind
+    (a vehicle driving forward), or one frame less than a metre ahead (creeping), are not said."""
+    from bevclassic.dataset import DatasetWriter
+    from bevclassic.dataset.validate import validate_dataset
+    from bevclassic.geometry import MapFrame
+    from bevclassic.raster import CLASSES, MapRaster
+
+    root = tmp_path / "ds"
+    frame = MapFrame((0.0, 0.0, 100.0, 100.0), 0.5)
+    cases = {"inverted": (15.0, 10.0, 5.0), "forward": (-15.0, -10.0, -5.0), "creeping": (0.5,)}
+    with DatasetWriter(root, classes=CLASSES) as w:
+        w.add_map("town", MapRaster(np.zeros((len(CLASSES), 200, 200), bool), CLASSES, frame))
+        for name, xs in cases.items():
+            hist = [{"lidar": f"{name}{i}.npy", "lidar_format": "npy", "rel_pose": {"x": x, "y": 0.2, "yaw": 0.0}}
+                    for i, x in enumerate(xs)]
+            w.add_sample({"id": name, "map": "maps/town.png", "pose": {"x": 50.0, "y": 50.0, "yaw": 0.0},
+                          "sensors": {"lidar": "a.npy", "lidar_format": "npy", "lidar_history": hist}})
+    _, errors, summary = validate_dataset(root, deep=False)
+    assert not errors and len(summary["warnings"]) == 1, summary["warnings"]
+    assert "samples.jsonl:1, key 'sensors.lidar_history': every earlier frame lies ahead of the current one " \
+           "(x 15, 10, 5 m): inverted odometry?" in summary["warnings"][0], summary["warnings"]

@@ -83,9 +83,9 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                                                      key=f"sensors.lidar_history[{j}].rel_pose")))
             for key, rels in (("history", [h.rel_pose for h in s.history]),
                               ("sensors.lidar_history", _sweep_rel_poses(s))):
-                odd = _newest_first(rels)
-                if odd:
-                    warnings.append(str(DatasetError(odd, file=samples_path, line=s.line, key=key)))
+                for odd in (_newest_first(rels), _all_ahead(rels)):
+                    if odd:
+                        warnings.append(str(DatasetError(odd, file=samples_path, line=s.line, key=key)))
             for key, yaw in _yaws(s):
                 if abs(yaw) > 2 * math.pi + 1e-9:  # legal, but a heading in degrees (90) reads as 14 turns + 1.7 rad
                     warnings.append(str(DatasetError(
@@ -200,6 +200,19 @@ def _newest_first(rels) -> str | None:
     shown = ", ".join(f"{v:.3g}" for v in d[:4]) + (", ..." if len(d) > 4 else "")
     return (f"each frame is farther from now than the one before it ({shown} m): newest first? The format lists "
             f"earlier frames oldest first, and the most recent ones (the last) are the ones fused")
+
+
+def _all_ahead(rels) -> str | None:
+    """Why earlier frames (rel_poses, or their (x, y)) look placed by inverted odometry, or None: each lies
+    ahead of the current ego pose (x > 0), one more than a metre. A vehicle driving forward leaves its earlier
+    frames behind it; the current pose in the earlier frame (the inverse) puts them ahead, and the fused query
+    is smeared: 4 samples of `synth --frames 4` fused with it were 8 m off at p_2m >= 0.9, without a word."""
+    xs = [r[0] if isinstance(r, tuple) else r.x for r in rels]
+    if not xs or min(xs) <= 0 or max(xs) <= 1.0:
+        return None
+    return (f"every earlier frame lies ahead of the current one (x {', '.join(f'{x:.3g}' for x in xs[:4])}"
+            f"{', ...' if len(xs) > 4 else ''} m): inverted odometry? rel_pose is the earlier ego pose in the "
+            f"current ego frame, behind a vehicle driving forward (x < 0); ahead only if it reversed")
 
 
 def _yaws(s: Sample) -> list[tuple[str, float]]:
