@@ -301,3 +301,26 @@ def test_validate_says_every_earlier_frame_lies_ahead_inverted_odometry(tmp_path
     assert not errors and len(summary["warnings"]) == 1, summary["warnings"]
     assert "samples.jsonl:1, key 'sensors.lidar_history': every earlier frame lies ahead of the current one " \
            "(x 15, 10, 5 m): inverted odometry?" in summary["warnings"][0], summary["warnings"]
+
+
+# --- a camera whose K does not fit its image is refused from the header, naming the image -----------------
+def test_a_camera_k_of_another_image_size_is_refused_before_decoding_naming_the_image(tmp_path, monkeypatch):
+    """A 16000 x 16000 JPEG beside a K of a 640 x 360 camera was decoded (and copied to RGB: 1.6 GB) before the
+    principal-point check refused it, and the segmenter's error named only "key 'sensors.cameras[0]'"."""
+    import cv2
+
+    from bevclassic.camera import rig
+
+    cv2.imwrite(str(tmp_path / "front.jpg"), np.zeros((2000, 2000, 3), np.uint8))
+    T = [[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]]
+    sensors = {"cameras": [{"name": "CAM_FRONT", "image": "front.jpg", "K": [[500, 0, 319.5], [0, 500, 179.5],
+                                                                             [0, 0, 1]], "T_ego_cam": T}]}
+
+    def no_decoding(*a, **k):
+        raise AssertionError("the image was decoded")
+
+    monkeypatch.setattr(rig, "read_image", no_decoding)
+    with pytest.raises(InputError) as e:
+        rig.cameras_from_sensors(sensors, tmp_path)
+    assert e.value.file == str(tmp_path / "front.jpg") and e.value.key == "sensors.cameras[0]"
+    assert "principal point (319.5, 179.5) lies outside the middle of the 2000 x 2000 image" in str(e.value)

@@ -275,7 +275,7 @@ def read_image(path: str | Path, *, key: str | None = None, file_for_errors=None
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"cannot decode image {path}", **where)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img)  # in place: a copy doubled the image's memory
 
 
 def mounting_problem(T_ego_cam: np.ndarray) -> str | None:
@@ -348,19 +348,26 @@ def cameras_from_sensors(sensors: Mapping, root: str | Path | None = None, *,
     out = []
     for j, c in enumerate(cams):
         k = f"sensors.cameras[{j}]"
+
+        def camera(size) -> Camera:
+            try:
+                return Camera(str(c["name"]), np.asarray(c["K"], float), np.asarray(c["T_ego_cam"], float), size)
+            except (ValueError, TypeError) as e:  # without a samples.jsonl to name (a segmenter's), the image
+                raise InputError(str(e), file=file_for_errors or root / c["image"], line=line, key=k) from None
+
+        # the header's size first: a K that does not fit the image is said before its pixels are decoded (a
+        # 16000 x 16000 JPEG took 1.6 GB to be refused so)
+        size = _checked_header(root / c["image"], dict(file=file_for_errors, line=line, key=f"{k}.image"))
         img = None
         if load_images:
+            if size is not None:
+                camera(size)
             img = read_image(root / c["image"], key=f"{k}.image", file_for_errors=file_for_errors, line=line)
             size = (img.shape[1], img.shape[0])
-        else:  # validate's deep pass: what eval would refuse, said before the run
-            size = _checked_header(root / c["image"], dict(file=file_for_errors, line=line, key=f"{k}.image"))
-            if size is None:  # not a PNG / JPEG (a BMP, a TIFF): decoded, as a camera preset would read it
-                size = _decoded_size(root / c["image"]) or (int(c.get("width", 1600)), int(c.get("height", 900)))
-        try:
-            cam = Camera(str(c["name"]), np.asarray(c["K"], float), np.asarray(c["T_ego_cam"], float), size)
-        except (ValueError, TypeError) as e:
-            raise InputError(str(e), file=file_for_errors, line=line, key=k) from None
-        out.append((cam, img))
+        elif size is None:  # validate's deep pass, of a file that is no PNG / JPEG (a BMP, a TIFF): decoded, as a
+            # camera preset would read it
+            size = _decoded_size(root / c["image"]) or (int(c.get("width", 1600)), int(c.get("height", 900)))
+        out.append((camera(size), img))
     return out
 
 
