@@ -306,9 +306,9 @@ def test_bev_refuses_T_or_format_for_a_dataset_sample_and_id_for_a_file(tmp_path
     sid = json.loads((ds / "samples.jsonl").read_text().splitlines()[0])["id"]
     shifted = json.dumps([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 5.0], [0, 0, 0, 1]])
     assert main(["bev", str(ds), "--id", sid, "--out", str(tmp_path / "b"), "-q", "--T", shifted]) != 0
-    assert "--T apply to a point-cloud file" in capsys.readouterr().err  # was: the sample's T, silently
+    assert "--T applies to a point-cloud file" in capsys.readouterr().err  # was: the sample's T, silently
     assert main(["bev", str(ds), "--id", sid, "--out", str(tmp_path / "b"), "-q", "--format", "kitti_bin"]) != 0
-    assert "--format apply to a point-cloud file" in capsys.readouterr().err
+    assert "--format applies to a point-cloud file" in capsys.readouterr().err
     cloud = ds / json.loads((ds / "samples.jsonl").read_text().splitlines()[0])["sensors"]["lidar"]
     assert main(["bev", str(cloud), "--id", sid, "--out", str(tmp_path / "b"), "-q"]) != 0
     assert f"--id {sid} names a sample of a dataset folder" in capsys.readouterr().err

@@ -324,3 +324,10 @@ def test_a_camera_k_of_another_image_size_is_refused_before_decoding_naming_the_
         rig.cameras_from_sensors(sensors, tmp_path)
     assert e.value.file == str(tmp_path / "front.jpg") and e.value.key == "sensors.cameras[0]"
     assert "principal point (319.5, 179.5) lies outside the middle of the 2000 x 2000 image" in str(e.value)
+
+
+def test_bev_T_given_empty_for_a_dataset_sample_is_refused_not_ignored(tmp_path, capsys):
+    """`--T ""` (an unset variable) beside a dataset folder was ignored: the sample's own T_ego_lidar used."""
+    (tmp_path / "ds").mkdir()
+    assert cli_main(["bev", str(tmp_path / "ds"), "--id", "s", "--out", str(tmp_path / "b"), "--T", ""]) == 2
+    assert "--T applies to a point-cloud file" in capsys.readouterr().err

@@ -108,10 +108,11 @@ def _check_arguments(args) -> None:
     if src.is_dir():
         if not args.id:
             raise InputError("a dataset folder needs --id SAMPLE_ID", file=src)
-        given = [flag for flag, v in (("--T", args.T), ("--format", args.format)) if v]
+        given = [flag for flag, v in (("--T", args.T), ("--format", args.format)) if v is not None]  # --T "" too
         if given:  # they were ignored: the sample's own T_ego_lidar / lidar_format were used without a word
-            raise InputError(f"{' and '.join(given)} apply to a point-cloud file; a dataset sample's lidar_format "
-                             f"and T_ego_lidar come from its samples.jsonl line", file=src)
+            raise InputError(f"{' and '.join(given)} appl{'y' if len(given) > 1 else 'ies'} to a point-cloud file; "
+                             f"a dataset sample's lidar_format and T_ego_lidar come from its samples.jsonl line",
+                             file=src)
         return
     if not src.exists():
         return  # said by _load_input: a missing input is bad data, not a usage error
