@@ -331,3 +331,20 @@ def test_bev_T_given_empty_for_a_dataset_sample_is_refused_not_ignored(tmp_path,
     (tmp_path / "ds").mkdir()
     assert cli_main(["bev", str(tmp_path / "ds"), "--id", "s", "--out", str(tmp_path / "b"), "--T", ""]) == 2
     assert "--T applies to a point-cloud file" in capsys.readouterr().err
+
+
+# --- bev says which fusion context's evidence tables made its fused pictures ------------------------------
+def test_bev_of_a_camera_sample_says_and_records_its_fusion_context(tmp_path, capsys):
+    """A night sample's fused pictures were written with the night tables, but neither the output nor bev.json
+    said which context was used (a sample read as day by a mistyped context looked the same)."""
+    pytest.importorskip("scipy")
+    ds = tmp_path / "ds"
+    assert cli_main(["synth", "--out", str(ds), "--samples", "1", "--seed", "12", "--town-size", "800", "-q",
+                     "--sensors", "lidar,camera"]) == 0
+    lines = [json.loads(t) for t in (ds / "samples.jsonl").read_text().splitlines()]
+    lines[0]["context"] = {"night": True, "rain": True}
+    (ds / "samples.jsonl").write_text("".join(json.dumps(t) + "\n" for t in lines))
+    capsys.readouterr()
+    assert cli_main(["bev", str(ds), "--id", lines[0]["id"], "--out", str(tmp_path / "b")]) == 0
+    assert "fusion    evidence tables of context night_rain" in capsys.readouterr().out
+    assert json.loads((tmp_path / "b" / "bev.json").read_text())["fusion_context"] == "night_rain"

@@ -104,11 +104,13 @@ def bev_arguments(parser) -> None:
                         help="fusion/camera segmenter option, e.g. --camera-set camera.ipm.max_range_m=30 "
                              "or --camera-set night.camera.divider=3.5,-0.1 (LLR+, LLR-; repeatable)")
     parser.add_argument("--camera-size", type=_panel_size, default=400,
-                        help=f"camera panel size in pixels (default 400, {PANEL_SIZE_RANGE[0]} to {PANEL_SIZE_RANGE[1]})")
+                        help=f"camera panel size in pixels (default 400, {PANEL_SIZE_RANGE[0]} to "
+                             f"{PANEL_SIZE_RANGE[1]})")
 
 
-def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None) -> list[Path]:
-    """Write the camera panels of a sample with cameras; return the files written.
+def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None, info: dict | None = None) -> list[Path]:
+    """Write the camera panels of a sample with cameras; return the files written (and put the evidence
+    tables' context, ``day`` ... ``night_rain``, into ``info["fusion_context"]`` when ``info`` is given).
 
     Runs the ``fusion`` segmenter on ``inputs`` (so the panels show exactly what
     the segmenter would produce: lidar-masked IPM, camera, lidar and fused BEVs):
@@ -126,6 +128,8 @@ def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None) -> list[Pa
         given = getattr(args, "camera_set", []) if args is not None else []
         seg = create("segmenter", "fusion", parse_overrides(given))
     res = seg.run(inputs)
+    if info is not None:
+        info["fusion_context"] = res.context
     pics = camera_panels(res.camera, lidar=res.lidar, fused=res.bev, quality=res.camera_quality,
                          size=getattr(args, "camera_size", 400) if args is not None else 400)
     out = Path(out)

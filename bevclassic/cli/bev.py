@@ -13,9 +13,10 @@ Input is either a point-cloud file (``--format`` when the name does not tell it,
 * ``bev.json``: summary (classes, areas, timing, point counts, the resolved options).
 
 Camera sections: when ``bevclassic.camera`` defines ``bev_arguments(parser)`` and
-``bev_panels(inputs, out, *, lidar, args, segmenter) -> list[Path]``, this command adds the
+``bev_panels(inputs, out, *, lidar, args, segmenter, info) -> list[Path]``, this command adds the
 former's options and calls the latter for samples with cameras (see :func:`run`), with the fusion
-segmenter built from ``--camera-set`` before any work.
+segmenter built from ``--camera-set`` before any work; ``info`` gets the evidence tables' context
+(``fusion_context``), which bev.json records and the command prints.
 """
 from __future__ import annotations
 
@@ -263,6 +264,8 @@ def run(args) -> int:
         print(f"observed  {summary['valid_m2']:.0f} m2 of {bev.frame.extent_m[0] * bev.frame.extent_m[1]:.0f} m2")
         for note in getattr(result, "notes", ()):  # the lidar front end's: why nothing was observed
             print(f"note      {note}")
+        if "fusion_context" in summary:  # the fused pictures' tables: a night sample read with day's said nothing
+            print(f"fusion    evidence tables of context {summary['fusion_context']}")
         for c, a in summary["area_m2"].items():
             if a > 0:
                 print(f"  {c:<14} {a:8.1f} m2")
@@ -312,7 +315,9 @@ def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files:
     _, panels = _camera_hooks()
     if panels is not None and inputs.sensors.get("cameras"):
         try:
-            extra = panels(inputs, out, lidar=result, args=args, segmenter=fusion)
+            info: dict = {}
+            extra = panels(inputs, out, lidar=result, args=args, segmenter=fusion, info=info)
+            summary.update(info)  # the night / rain tables the fused pictures were made with
         except BaseException:  # stopped inside the hook (Ctrl-C): its pictures so far, for the next run to remove
             files += sorted(p.name for p in out.glob("camera_*.png") if p.name not in files)
             raise
