@@ -348,3 +348,14 @@ def test_bev_of_a_camera_sample_says_and_records_its_fusion_context(tmp_path, ca
     assert cli_main(["bev", str(ds), "--id", lines[0]["id"], "--out", str(tmp_path / "b")]) == 0
     assert "fusion    evidence tables of context night_rain" in capsys.readouterr().out
     assert json.loads((tmp_path / "b" / "bev.json").read_text())["fusion_context"] == "night_rain"
+
+
+def test_the_ground_checks_read_their_json_as_every_reader_does(tmp_path):
+    """nuscenes_ground_points' calib_pose.json and av2_ground_points' Sim2 file were read with json.loads: a
+    torn file was a JSONDecodeError traceback, a key given twice read with its last value."""
+    from bevclassic.vector.checks import nuscenes_ground_points
+
+    (tmp_path / "calib_pose.json").write_text('{"lidar": {"file": "a.pcd.bin",\n "lidar2ego": [1,')
+    with pytest.raises(InputError) as e:
+        nuscenes_ground_points(tmp_path)
+    assert e.value.file == str(tmp_path / "calib_pose.json") and e.value.line == 2

@@ -17,11 +17,11 @@ folder:
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from .._io import SMALL_JSON_BYTES, load_json
 from ..errors import InputError
 from .model import VectorMap
 from .rasterize import map_frame_for, rasterize
@@ -105,7 +105,7 @@ def _near_ground_surface(logdir: Path, city: np.ndarray, tol_m: float) -> np.nda
         raise InputError(f"a ground-height surface is one 2-D array, got shape {shape}", file=heights[0])
     check_raster_size(shape, 1, 8.0, what="ground-height surface", file=heights[0])
     gh = np.load(heights[0], allow_pickle=False).astype(float)
-    sim = json.loads(sims[0].read_text())
+    sim = load_json(sims[0], what="Sim2 file", max_bytes=SMALL_JSON_BYTES)  # malformed, a key twice: located
     R = np.asarray(sim["R"], float).reshape(2, 2)
     uv = float(sim["s"]) * (city[:, :2] @ R.T + np.asarray(sim["t"], float))
     c, r = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
@@ -128,7 +128,7 @@ def nuscenes_ground_points(sample_dir: str | Path, *, tol_m: float = 0.1,
     cp_path = sample_dir / "calib_pose.json"
     if not cp_path.is_file():
         raise InputError("calib_pose.json not found", file=cp_path)
-    cp = json.loads(cp_path.read_text())
+    cp = load_json(cp_path, what="calibration file", max_bytes=SMALL_JSON_BYTES)
     try:
         L = np.asarray(cp["lidar"]["lidar2ego"], float)
         E = np.asarray(cp["ego2global"], float)
