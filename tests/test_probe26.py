@@ -359,3 +359,22 @@ def test_the_ground_checks_read_their_json_as_every_reader_does(tmp_path):
     with pytest.raises(InputError) as e:
         nuscenes_ground_points(tmp_path)
     assert e.value.file == str(tmp_path / "calib_pose.json") and e.value.line == 2
+
+
+def test_validate_says_a_history_frame_without_the_validity_mask_its_query_has(tmp_path):
+    """A sample whose query has a query_valid but whose history frame 1 has none: valid without a word, while the
+    frame's unobserved pixels fused as observed 'no road' (`synth --frames 4`, frames=4: 0.57 m -> 187 m off)."""
+    from bevclassic.dataset.validate import validate_dataset
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--seed", "11", "--frames", "3",
+                     "--town-size", "800", "-q"]) == 0
+    _, errors, summary = validate_dataset(tmp_path / "d", deep=False)
+    assert not errors and not summary["warnings"]
+    p = tmp_path / "d" / "samples.jsonl"
+    lines = [json.loads(t) for t in p.read_text().splitlines()]
+    del lines[0]["history"][1]["query_valid"]
+    p.write_text("".join(json.dumps(t) + "\n" for t in lines))
+    _, errors, summary = validate_dataset(tmp_path / "d", deep=False)
+    assert not errors and len(summary["warnings"]) == 1
+    assert "samples.jsonl:1, key 'history[1].query_valid': no query_valid, while the sample's query has one" \
+           in summary["warnings"][0]

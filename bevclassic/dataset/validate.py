@@ -81,6 +81,13 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 if far:
                     warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
                                                      key=f"sensors.lidar_history[{j}].rel_pose")))
+            bare = [j for j, h in enumerate(s.history) if h.query_valid is None]
+            if s.query_valid is not None and bare:  # legal, but the validity mask forgotten where it was written
+                which = ", ".join(map(str, bare[:5])) + (", ..." if len(bare) > 5 else "")
+                warnings.append(str(DatasetError(
+                    f"no query_valid, while the sample's query has one: every pixel of the frame counts as observed "
+                    f"(what it did not see reads as 'no road' when fused)", file=samples_path, line=s.line,
+                    key=f"history[{which}].query_valid")))
             for key, rels in (("history", [h.rel_pose for h in s.history]),
                               ("sensors.lidar_history", _sweep_rel_poses(s))):
                 for odd in (_newest_first(rels), _all_ahead(rels)):
