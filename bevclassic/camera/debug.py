@@ -108,9 +108,8 @@ def bev_arguments(parser) -> None:
                              f"{PANEL_SIZE_RANGE[1]})")
 
 
-def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None, info: dict | None = None) -> list[Path]:
-    """Write the camera panels of a sample with cameras; return the files written (and put the evidence
-    tables' context, ``day`` ... ``night_rain``, into ``info["fusion_context"]`` when ``info`` is given).
+def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None) -> list[Path]:
+    """Write the camera panels of a sample with cameras; return the files written.
 
     Runs the ``fusion`` segmenter on ``inputs`` (so the panels show exactly what
     the segmenter would produce: lidar-masked IPM, camera, lidar and fused BEVs):
@@ -128,8 +127,6 @@ def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None, info: dict
         given = getattr(args, "camera_set", []) if args is not None else []
         seg = create("segmenter", "fusion", parse_overrides(given))
     res = seg.run(inputs)
-    if info is not None:
-        info["fusion_context"] = res.context
     pics = camera_panels(res.camera, lidar=res.lidar, fused=res.bev, quality=res.camera_quality,
                          size=getattr(args, "camera_size", 400) if args is not None else 400)
     out = Path(out)

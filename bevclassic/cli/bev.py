@@ -13,10 +13,10 @@ Input is either a point-cloud file (``--format`` when the name does not tell it,
 * ``bev.json``: summary (classes, areas, timing, point counts, the resolved options).
 
 Camera sections: when ``bevclassic.camera`` defines ``bev_arguments(parser)`` and
-``bev_panels(inputs, out, *, lidar, args, segmenter, info) -> list[Path]``, this command adds the
+``bev_panels(inputs, out, *, lidar, args, segmenter) -> list[Path]``, this command adds the
 former's options and calls the latter for samples with cameras (see :func:`run`), with the fusion
-segmenter built from ``--camera-set`` before any work; ``info`` gets the evidence tables' context
-(``fusion_context``), which bev.json records and the command prints.
+segmenter built from ``--camera-set`` before any work; bev.json records the context whose evidence
+tables that segmenter takes (``fusion_context``), and the command prints it.
 """
 from __future__ import annotations
 
@@ -315,13 +315,14 @@ def _write(args, out: Path, inputs, name: str, seg, result, cpu_s: float, files:
     _, panels = _camera_hooks()
     if panels is not None and inputs.sensors.get("cameras"):
         try:
-            info: dict = {}
-            extra = panels(inputs, out, lidar=result, args=args, segmenter=fusion, info=info)
-            summary.update(info)  # the night / rain tables the fused pictures were made with
+            extra = panels(inputs, out, lidar=result, args=args, segmenter=fusion)
         except BaseException:  # stopped inside the hook (Ctrl-C): its pictures so far, for the next run to remove
             files += sorted(p.name for p in out.glob("camera_*.png") if p.name not in files)
             raise
         files += [str(Path(p).name) for p in extra or []]
+        from ..fusion import context_name
+
+        summary["fusion_context"] = context_name(inputs.context)  # the tables the fused pictures were made with
 
     summary["files"] = list(files)
     atomic_write_text(out / "bev.json", json.dumps(summary, indent=2))
