@@ -99,8 +99,8 @@ def json_loads(text: str) -> Any:
     """``json.loads`` of a user's file: an integer literal past float range (``1000...0``, 400
     digits) reads as +-inf, where math.isfinite on it raised OverflowError, a traceback; an object naming a key
     twice raises :class:`DuplicateKeyError` (a JSONDecodeError) at that key's line and column. The check costs
-    ~20% of the parse (61 MB of AV2 map JSON: 1.38 s -> 1.65 s); only a text that has a repeated key is parsed
-    again to find it."""
+    about a fifth of the parse (eval/results/probe26_notes.md); only a text that has a repeated key is parsed
+    again, to find it."""
     try:
         return json.loads(text, parse_int=_json_int, object_pairs_hook=_unique_pairs)
     except _Duplicate:

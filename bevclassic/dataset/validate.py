@@ -88,7 +88,7 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                     f"no query_valid, while the sample's query has one: every pixel of the frame counts as observed "
                     f"(what it did not see reads as 'no road' when fused)", file=samples_path, line=s.line,
                     key=f"history[{which}].query_valid")))
-            for key, rels in (("history", [h.rel_pose for h in s.history]),
+            for key, rels in (("history", [(h.rel_pose.x, h.rel_pose.y) for h in s.history]),
                               ("sensors.lidar_history", _sweep_rel_poses(s))):
                 for odd in (_newest_first(rels), _all_ahead(rels)):
                     if odd:
@@ -196,12 +196,12 @@ def _sweep_rel_poses(s: Sample) -> list:
     return out
 
 
-def _newest_first(rels) -> str | None:
-    """Why earlier frames (rel_poses, or their (x, y)) look listed newest first, or None. The format lists them
+def _newest_first(rels: list) -> str | None:
+    """Why earlier frames (their rel_poses' (x, y)) look listed newest first, or None. The format lists them
     oldest first and the localizer fuses the most recent ones, the list's last (``frames`` - 1, a lidar's
     ``max_history``): listed the other way round, frames=2 fused the frame farthest back. Said when each frame is
     farther from now than the one before it, by more than a metre in all."""
-    d = [math.hypot(*(r if isinstance(r, tuple) else (r.x, r.y))) for r in rels]
+    d = [math.hypot(x, y) for x, y in rels]
     if len(d) < 2 or d[-1] - d[0] <= 1.0 or any(b <= a for a, b in zip(d, d[1:])):
         return None
     shown = ", ".join(f"{v:.3g}" for v in d[:4]) + (", ..." if len(d) > 4 else "")
@@ -209,12 +209,12 @@ def _newest_first(rels) -> str | None:
             f"earlier frames oldest first, and the most recent ones (the last) are the ones fused")
 
 
-def _all_ahead(rels) -> str | None:
-    """Why earlier frames (rel_poses, or their (x, y)) look placed by inverted odometry, or None: each lies
-    ahead of the current ego pose (x > 0), one more than a metre. A vehicle driving forward leaves its earlier
-    frames behind it; the current pose in the earlier frame (the inverse) puts them ahead, and the fused query
-    is smeared: 4 samples of `synth --frames 4` fused with it were 8 m off at p_2m >= 0.9, without a word."""
-    xs = [r[0] if isinstance(r, tuple) else r.x for r in rels]
+def _all_ahead(rels: list) -> str | None:
+    """Why earlier frames (their rel_poses' (x, y)) look placed by inverted odometry, or None: each lies ahead
+    of the current ego pose (x > 0), one more than a metre. A vehicle driving forward leaves its earlier frames
+    behind it; the current pose in the earlier frame (the inverse) puts them ahead, and the fused query is
+    smeared while the localizer stays sure of it."""
+    xs = [x for x, _ in rels]
     if not xs or min(xs) <= 0 or max(xs) <= 1.0:
         return None
     return (f"every earlier frame lies ahead of the current one (x {', '.join(f'{x:.3g}' for x in xs[:4])}"

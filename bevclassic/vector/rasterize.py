@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D
-from ..raster import (CLASSES, BEVRaster, MapRaster, check_raster_size, draw_polylines, fill_polygons,
+from ..raster import (CLASSES, DRAW_SHIFT, BEVRaster, MapRaster, check_raster_size, draw_polylines, fill_polygons,
                       positive_finite, render_query)
 from .model import AreaFeature, LineFeature, VectorMap
 
@@ -82,7 +82,7 @@ def map_frame_holding(vmap: VectorMap, frame: MapFrame) -> MapFrame:
 
     x0, y0, x1, y1 = frame.bounds
     r = frame.resolution
-    near = r / 16  # DRAW_SHIFT's fixed point: a vertex closer than this to the edge is drawn on it
+    near = r / (1 << DRAW_SHIFT)  # the drawing's fixed point: a vertex closer than this to the edge is drawn on it
     beyond = max(r, 1.0) * 1e6
     east = shapely.box(x1 - near, y0 - beyond, x1 + beyond, y1 + beyond)
     south = shapely.box(x0 - beyond, y0 - beyond, x1 + beyond, y0 + near)
