@@ -378,3 +378,19 @@ def test_validate_says_a_history_frame_without_the_validity_mask_its_query_has(t
     assert not errors and len(summary["warnings"]) == 1
     assert "samples.jsonl:1, key 'history[1].query_valid': no query_valid, while the sample's query has one" \
            in summary["warnings"][0]
+
+
+def test_an_osm_element_giving_one_tag_key_twice_is_refused_at_the_second_tag(tmp_path):
+    """A hand-edited way tagged highway=footway and highway=primary was read as a footway (libosmium keeps both
+    tags, `tags.get` takes the first), without a word; the OSM API refuses such an element."""
+    from bevclassic.vector import read_vector_map
+
+    (tmp_path / "two.osm").write_text(
+        "<?xml version='1.0'?>\n<osm version='0.6'>\n"
+        "  <node id='1' lat='60.17' lon='24.94' version='1'/>\n  <node id='2' lat='60.17' lon='24.945' version='1'/>\n"
+        "  <way id='10' version='1'>\n    <nd ref='1'/>\n    <nd ref='2'/>\n"
+        "    <tag k='highway' v='footway'/>\n    <tag k='highway' v='primary'/>\n  </way>\n</osm>\n")
+    with pytest.raises(InputError) as e:
+        read_vector_map(tmp_path / "two.osm", "osm")
+    assert e.value.line == 9 and e.value.key == "way 10.highway"
+    assert "tag 'highway' given twice ('footway', 'primary')" in str(e.value)

@@ -440,6 +440,8 @@ def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_
             if o.deleted or (kind is not None and oid in gone[kind]):  # visible='false', JOSM's action='delete'
                 note("elements deleted in the editor (action=delete / visible=false)")
                 continue
+            if len(tags) > 1 and kind is not None:
+                _check_unique_tags(tags, kind, oid, path, xml)
             if o.is_node():
                 hw = tags.get("highway")
                 kinds = []
@@ -663,6 +665,41 @@ def _check_node_ranges(nodes, path: Path, xml: Path) -> None:
         field, v = ("lat", lat) if not -90 <= lat <= 90 else ("lon", lon)
         raise InputError(f"node {'latitude' if field == 'lat' else 'longitude'} out of range, got {v:g}",
                          file=path, line=_line_of(xml, "node", str(n.ref)), key=f"node {n.ref}.{field}")
+
+
+def _check_unique_tags(tags, kind: str, oid: int, path: Path, xml: Path) -> None:
+    """Refuse an element that gives one tag key twice (``highway=footway`` and ``highway=primary``): OSM's data
+    model has one value a key (the API refuses such an element), libosmium keeps both and a reader takes the first
+    it meets, so a hand-edited file's way read as whichever came first, without a word. Names the second tag's
+    line in an XML file."""
+    keys = [t.k for t in tags]
+    if len(set(keys)) == len(keys):
+        return
+    k = next(key for i, key in enumerate(keys) if key in keys[:i])
+    values = [t.v for t in tags if t.k == k]
+    raise InputError(f"tag {k!r} given twice ({', '.join(map(repr, values))}): an element has one value a key, "
+                     f"and readers differ on which one counts", file=path,
+                     line=_second_tag_line(xml, kind, str(oid), k), key=f"{kind} {oid}.{k}")
+
+
+def _second_tag_line(path: Path, element: str, eid: str, key: str) -> int | None:
+    """The 1-based line of the second ``<tag k='key'`` inside ``<element id='eid'>`` of an ``.osm`` XML (plain
+    or compressed; on an error path only), else None."""
+    start = re.compile(r"<" + element + r"\s[^>]*?\bid\s*=\s*[\"']" + re.escape(eid) + r"[\"']")
+    tag = re.compile(r"<tag\s[^>]*?\bk\s*=\s*[\"']" + re.escape(key) + r"[\"']")
+    inside, seen = False, 0
+    for i, text in enumerate(_xml_lines(path), 1):
+        if not inside:
+            m = start.search(text)
+            if m is None:
+                continue
+            inside, text = True, text[m.end():]
+        seen += len(tag.findall(text))
+        if seen >= 2:
+            return i
+        if f"</{element}>" in text:
+            return None
+    return None
 
 
 def _line_of(path: Path, element: str, eid: str) -> int | None:
