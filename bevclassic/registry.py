@@ -4,7 +4,8 @@ Each registered class has a nested dataclass ``Config``; :func:`create` builds i
 from a mapping and raises on unknown keys. Third-party packages add stages through
 the entry-point group ``bevclassic.plugins``: each entry point is a module (or a
 callable) that, when loaded, calls :func:`register`. A plugin that fails to import
-is recorded with its error (:func:`plugin_errors`) and does not break the others.
+is recorded with its error (:func:`plugin_errors`) and does not break the others; so is one that registers
+a name another class has (a built-in's: the built-ins are registered first).
 """
 from __future__ import annotations
 
@@ -60,11 +61,21 @@ def register(kind: str, name: str, *, source: str | None = None) -> Callable[[ty
         if cfg is None or not dataclasses.is_dataclass(cfg):
             raise TypeError(f"{cls.__name__} must define a dataclass 'Config' to be registered")
         src = source or ("builtin" if cls.__module__.startswith("bevclassic.") else cls.__module__)
+        taken = _registry[kind].get(name)
+        if taken is not None and _qualified(taken.cls) != _qualified(cls):  # the same class again: a reload
+            # a plugin named "pyramid" replaced the built-in silently (every preset then ran it under the
+            # built-in's name), or was replaced by it, as the modules happened to be imported
+            raise ValueError(f"{kind} {name!r} is taken by {_qualified(taken.cls)} ({taken.source}): register "
+                             f"{_qualified(cls)} under another name")
         doc = (cls.__doc__ or "").strip().splitlines()
         _registry[kind][name] = Entry(kind, name, cls, src, doc[0] if doc else "")
         return cls
 
     return deco
+
+
+def _qualified(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 def _ensure_builtins(kind: str) -> None:
@@ -82,6 +93,9 @@ def load_plugins(force: bool = False) -> dict[str, str]:
         return dict(_plugin_errors)
     _plugins_loaded = True
     from importlib.metadata import entry_points
+
+    for kind in KINDS:  # the built-ins first, whichever kind is asked for: a plugin cannot take their names
+        _ensure_builtins(kind)
 
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         try:

@@ -394,3 +394,45 @@ def test_an_osm_element_giving_one_tag_key_twice_is_refused_at_the_second_tag(tm
         read_vector_map(tmp_path / "two.osm", "osm")
     assert e.value.line == 9 and e.value.key == "way 10.highway"
     assert "tag 'highway' given twice ('footway', 'primary')" in str(e.value)
+
+
+# --- a plugin cannot take a built-in stage's name -----------------------------------------------------------
+def test_a_plugin_registering_a_built_in_name_is_refused_and_reported(tmp_path):
+    """An entry-point plugin registering an aligner "correlation" replaced the built-in silently (every preset then
+    ran the plugin under the built-in's name), or was replaced by it, as the modules happened to be imported."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    site = tmp_path / "site"
+    (site / "shadow-0.1.dist-info").mkdir(parents=True)
+    (site / "shadowplug.py").write_text(textwrap.dedent('''
+        from dataclasses import dataclass
+        from bevclassic.registry import register
+
+        @register("aligner", "correlation")
+        class Shadow:
+            """A plugin aligner under the built-in's name."""
+
+            @dataclass(frozen=True)
+            class Config:
+                pass
+
+            def __init__(self, config):
+                self.config = config
+        '''))
+    (site / "shadow-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: shadow\nVersion: 0.1\n")
+    (site / "shadow-0.1.dist-info" / "entry_points.txt").write_text("[bevclassic.plugins]\nshadow = shadowplug\n")
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(repo)]))
+    code = ("from bevclassic import registry\n"
+            "print(registry.get('aligner', 'correlation').cls.__module__)\n"
+            "print(registry.plugin_errors().get('shadow', ''))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    module, error = out.stdout.splitlines()[:2]
+    assert module == "bevclassic.alignment.correlation", out.stdout
+    assert "aligner 'correlation' is taken by bevclassic.alignment.correlation." in error and \
+           "register shadowplug.Shadow under another name" in error, error
