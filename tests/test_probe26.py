@@ -436,3 +436,21 @@ def test_a_plugin_registering_a_built_in_name_is_refused_and_reported(tmp_path):
     assert module == "bevclassic.alignment.correlation", out.stdout
     assert "aligner 'correlation' is taken by bevclassic.alignment.correlation." in error and \
            "register shadowplug.Shadow under another name" in error, error
+
+
+def test_validate_says_a_history_frame_naming_the_query_or_another_frame_s_raster(tmp_path):
+    """A script that wrote one path for every frame: history[2] naming the sample's own query PNG, or history[1]
+    history[0]'s, was valid without a word; fused, one raster is laid over itself, shifted by the rel_pose."""
+    from bevclassic.dataset.validate import validate_dataset
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--seed", "11", "--frames", "4",
+                     "--town-size", "800", "-q"]) == 0
+    p = tmp_path / "d" / "samples.jsonl"
+    lines = [json.loads(t) for t in p.read_text().splitlines()]
+    lines[0]["history"][2]["query"] = lines[0]["query"]
+    lines[1]["history"][1]["query"] = lines[1]["history"][0]["query"]
+    p.write_text("".join(json.dumps(t) + "\n" for t in lines))
+    _, errors, summary = validate_dataset(tmp_path / "d", deep=False)
+    assert not errors and len(summary["warnings"]) == 2, summary["warnings"]
+    assert "samples.jsonl:1, key 'history[2].query': names the raster of the sample's query" in summary["warnings"][0]
+    assert "samples.jsonl:2, key 'history[1].query': names the raster of history[0]" in summary["warnings"][1]

@@ -81,6 +81,13 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
                 if far:
                     warnings.append(str(DatasetError(far, file=samples_path, line=s.line,
                                                      key=f"sensors.lidar_history[{j}].rel_pose")))
+            named: dict[str, str] = {} if s.query is None else {s.query: "the sample's query"}
+            for j, h in enumerate(s.history):  # a script that wrote one path for every frame: fused, it smears itself
+                if h.query in named:
+                    warnings.append(str(DatasetError(
+                        f"names the raster of {named[h.query]} ({h.query}): fused at its rel_pose, one raster is "
+                        f"laid over itself, shifted", file=samples_path, line=s.line, key=f"history[{j}].query")))
+                named.setdefault(h.query, f"history[{j}]")
             bare = [j for j, h in enumerate(s.history) if h.query_valid is None]
             if s.query_valid is not None and bare:  # legal, but the validity mask forgotten where it was written
                 which = ", ".join(map(str, bare[:5])) + (", ..." if len(bare) > 5 else "")
