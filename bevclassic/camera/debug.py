@@ -104,7 +104,8 @@ def bev_arguments(parser) -> None:
                         help="fusion/camera segmenter option, e.g. --camera-set camera.ipm.max_range_m=30 "
                              "or --camera-set night.camera.divider=3.5,-0.1 (LLR+, LLR-; repeatable)")
     parser.add_argument("--camera-size", type=_panel_size, default=400,
-                        help=f"camera panel size in pixels (default 400, {PANEL_SIZE_RANGE[0]} to {PANEL_SIZE_RANGE[1]})")
+                        help=f"camera panel size in pixels (default 400, {PANEL_SIZE_RANGE[0]} to "
+                             f"{PANEL_SIZE_RANGE[1]})")
 
 
 def bev_panels(inputs, out, *, lidar=None, args=None, segmenter=None) -> list[Path]:
