@@ -115,6 +115,7 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
 
     if name_or_file is None or name_or_file == "":
         name_or_file = DEFAULT_PRESET
+    source = None  # the preset file, named by an error in its options
     if isinstance(name_or_file, Mapping):  # options themselves (bc.localize(preset=bc.preset("accurate")))
         base, label = name_or_file, "custom"
     elif not isinstance(name_or_file, (str, os.PathLike)):
@@ -131,7 +132,7 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
             path = path / "config.json"
         if not path.is_file():
             raise ConfigError(f"preset file not found: {path}")
-        base = load_config_json(path)
+        base, source = load_config_json(path), path
         if not isinstance(base, Mapping):
             raise ConfigError(f"{path}: a preset file must be a JSON object of localizer options, got "
                               f"{type(base).__name__}")
@@ -151,7 +152,12 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     # every stage of the base named before the overrides: a stage renamed by one starts from its own defaults
     # whether or not the base spelled the old stage's name (its options stay as given: a derived option, such
     # as the place search's noise table of the channels, is derived again from what the overrides change)
-    base = LocalizerConfig.from_mapping(base).to_mapping()
+    try:
+        base = LocalizerConfig.from_mapping(base).to_mapping()
+    except ConfigError as e:  # the file's own options, before any override: name the file
+        if source is None:
+            raise
+        raise ConfigError(f"{source}: {e}") from None
     # dotted keys, as the message above and --set spell them
     merged = apply_overrides(base, expand_dotted(overrides or {}))
     return label, LocalizerConfig.from_mapping(merged).resolved()

@@ -404,3 +404,49 @@ def test_a_cameras_only_sample_under_auto_is_unrated(tmp_path):
         s = ds.samples[0]
     r = Localizer(resolve("fast")[1]).localize_sample(ds, s)
     assert r.p_2m is not None and r.accepted is None  # was ACCEPT / REJECT on a table never fitted on cameras
+
+
+# --- probe26's left-overs: a preset file's bad option names the file; a dataset map's east-edge line -----------------
+def test_a_preset_files_bad_option_names_the_file(tmp_path):
+    import json
+
+    import pytest
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.presets import resolve
+
+    for body, what in (({"frames": 0}, "frames: 0 is out of range"), ({"base": 1}, "unknown key 'base'")):
+        path = tmp_path / "p1.json"
+        path.write_text(json.dumps(body))
+        with pytest.raises(ConfigError, match=rf"^{path}: .*{what}"):
+            resolve(str(path))
+    with pytest.raises(ConfigError, match=r"^localizer\.frames"):  # an override's own error is the override's
+        resolve("fast", {"frames": 0})
+
+
+def test_a_dataset_map_draws_a_stop_line_along_its_east_edge(tmp_path):
+    import json
+
+    import cv2
+    import numpy as np
+
+    from bevclassic.builders import build_from_map
+    from bevclassic.vector import read_vector_map
+
+    square = [[0, 0], [600, 0], [600, 600], [0, 600], [0, 0]]
+    feats = [{"type": "Feature", "properties": {"layer": "drivable_area"},
+              "geometry": {"type": "Polygon", "coordinates": [square]}}]
+    for x in (0.0, 600.0):  # stop lines along the west and the east edge
+        feats.append({"type": "Feature", "properties": {"layer": "stop_line", "width_m": 0.5},
+                      "geometry": {"type": "LineString", "coordinates": [[x, 200.0], [x, 400.0]]}})
+    src = tmp_path / "big.geojson"
+    src.write_text(json.dumps({"type": "FeatureCollection", "features": feats}))
+    build_from_map(read_vector_map(src), tmp_path / "d", samples=1, seed=3, level="clean")
+    pngs = sorted((tmp_path / "d" / "maps").glob("*.png"))
+    frame = json.loads(pngs[0].with_suffix(".json").read_text())
+    bits = cv2.imread(str(pngs[0]), cv2.IMREAD_UNCHANGED)
+    assert frame["bounds"][2] > 600.0  # grown a pixel east for the line on x = 600
+    classes = json.loads((tmp_path / "d" / "dataset.json").read_text())["classes"]
+    stop = (bits >> classes.index("stop_line")) & 1 if bits.ndim == 2 else None
+    cols = np.flatnonzero(stop.any(axis=0))
+    assert cols.min() == 0 and cols.max() == stop.shape[1] - 1  # both edges' lines drawn

@@ -23,7 +23,7 @@ from ..errors import InputError
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
 from ..raster import BEVRaster, MapRaster, render_query
 from ..vector.model import VectorMap
-from ..vector.rasterize import map_frame_for, rasterize, render_vector_query
+from ..vector.rasterize import map_frame_for, map_frame_holding, rasterize, render_vector_query
 
 __all__ = ["SHARED_MAX_PX", "MapStore", "store_frame", "BuildSummary", "RoadSampler", "sample_road_pose",
            "road_heading", "poses_back_along", "check_inside", "check_drivable_area", "link_sensor"]
@@ -48,7 +48,8 @@ def store_frame(vmap: VectorMap, resolution: float, *, window_m: float = 500.0, 
     """The frame of :class:`MapStore`'s map of ``vmap`` (its arguments): the map's bounds snapped outwards to
     pixels, grown to at least ``window_m`` and, with ``cell_m``, to whole cells. Known before anything is
     written (a builder's :class:`RoadSampler` keeps its poses inside it)."""
-    frame = map_frame_for(vmap.bounds, resolution, margin_m=margin_m, min_size_m=window_m)
+    # a line along the map's east or south edge is drawn in a pixel grown for it, as `map render` draws it
+    frame = map_frame_holding(vmap, map_frame_for(vmap.bounds, resolution, margin_m=margin_m, min_size_m=window_m))
     if cell_m is None:
         return frame
     # cell_m is a whole number of pixels (checked by the caller), so the cell grid is on the pixel grid
