@@ -16,6 +16,7 @@ import dataclasses
 import difflib
 import json
 import math
+import numbers
 import re
 import typing
 from dataclasses import dataclass
@@ -110,10 +111,32 @@ def check_options(obj, where: str = "config") -> None:
     hints = typing.get_type_hints(type(obj))
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
+        _check_plain_type(value, hints[f.name], f"{where}.{f.name}")
         if typing.get_origin(hints[f.name]) is typing.Literal and value not in typing.get_args(hints[f.name]):
             choices = ", ".join(repr(a) for a in typing.get_args(hints[f.name]))
             raise ConfigError(f"{where}.{f.name}: {value!r} is not one of {choices}")
         _check_range(value, f, hints[f.name], f"{where}.{f.name}")
+
+
+def _check_plain_type(value: Any, tp: Any, where: str) -> None:
+    """A field declared ``int``, ``float``, ``bool``, ``str`` or a config dataclass holds one (for a config built
+    directly: :func:`from_mapping` coerces a mapping's values). ``frames=2.5`` failed at the first sample's slice,
+    ``frames=True`` wrote a config.json that does not read back."""
+    if tp is bool:
+        ok = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's bool, without importing numpy
+    elif tp is int:
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    elif tp is float:
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    elif tp is str:
+        ok = isinstance(value, str)
+    elif dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        ok = isinstance(value, tp)
+    else:
+        return
+    if not ok:
+        want = tp.__name__ if tp in (bool, int, float, str) else f"a {tp.__name__}"
+        raise ConfigError(f"{where}: expected {want}, got {type(value).__name__} {value!r:.60}")
 
 
 def _numbers(value: Any, where: str) -> Iterator[tuple[str, Any]]:
@@ -254,6 +277,8 @@ def from_mapping(cls, data: Mapping | None, *, where: str = "config"):
     try:
         obj = cls(**kwargs)
     except (TypeError, ValueError) as e:
+        if isinstance(e, ConfigError) and str(e).startswith(where):  # it names its key already (check_options)
+            raise
         raise ConfigError(f"{where}: {e}") from e
     return obj
 

@@ -10,7 +10,7 @@ stage is picked by name from :mod:`bevclassic.registry` with its own options::
     result.pose, result.ok, result.reason, result.timings
 
 The coarse stage ranks the grid cells; the fine stage aligns the ``top_k`` best
-distinct candidates (3x3 blocks that do not overlap an earlier one; with
+candidates whose cell is not inside an earlier one's 3x3 block (``distinct_radius``; with
 ``top_k_margin`` < 1 only when the coarse margin is below it) and keeps one
 estimate: the most confident (``select: confidence``) or the one whose pose scores
 the highest masked NCC of the query against the map at the map's resolution
@@ -48,6 +48,11 @@ class StageConfig:
 
     name: str
     options: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not isinstance(self.options, Mapping):
+            raise ConfigError(f"a stage is a name (str) and a mapping of options, got name {self.name!r:.40} and "
+                              f"options {self.options!r:.60}")
 
 
 def _segmenter() -> StageConfig:
@@ -197,7 +202,9 @@ class LocalizationResult:
         Index into ``aligned`` of the winner.
     timings : dict of str -> float
         Wall seconds of ``segment``, ``fuse``, ``prepare`` (0 when the window index was
-        reused), ``retrieve``, ``align``, ``integrity`` (p_2m and hypotheses) and ``total``.
+        reused), ``retrieve``, ``align``, ``integrity`` (p_2m and hypotheses) and ``total``; from
+        :meth:`Localizer.localize_sample` and :meth:`Localizer.localize_map` also ``index`` (building or
+        loading the map's index, 0 when it was kept or the retriever has none).
     query : BEVRaster or None
         The (fused) query that was localized, for pictures. It makes a result about 1.1 MB at the paper's
         query size (2 with ``latest``): a script localizing many queries keeps what it needs (``pose``,
@@ -501,7 +508,9 @@ class Localizer:
         self._check_inputs(inputs)  # before the map's index, which takes seconds to minutes on a city
         window = map_raster.crop(grid.window)
         if not supports_map_index(self.retriever):
-            return self.localize(inputs, window, grid, history=history)
+            result = self.localize(inputs, window, grid, history=history)
+            result.timings["index"] = 0.0  # no map index: as localize_sample says it
+            return result
         # one map's index in memory at a time, whichever path built it: the store localize_sample uses,
         # under a key of the raster's digest (a dataset's map is keyed by its file, so the two never match)
         store = self._cache.maps

@@ -450,3 +450,31 @@ def test_a_dataset_map_draws_a_stop_line_along_its_east_edge(tmp_path):
     stop = (bits >> classes.index("stop_line")) & 1 if bits.ndim == 2 else None
     cols = np.flatnonzero(stop.any(axis=0))
     assert cols.min() == 0 and cols.max() == stop.shape[1] - 1  # both edges' lines drawn
+
+
+# --- review26 #3, #11: a config built directly; the index timing of every localize_map ------------------------------
+def test_a_localizer_config_built_directly_with_a_wrong_type_is_refused_naming_the_field():
+    import numpy as np
+    import pytest
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import LocalizerConfig, StageConfig
+
+    for kw, what in (({"frames": 2.5}, "localizer.frames: expected int"), ({"frames": True}, "localizer.frames"),
+                     ({"top_k": 1.5}, "localizer.top_k"), ({"segmenter": {"name": "query"}}, "localizer.segmenter"),
+                     ({"min_confidence": "0.5"}, "localizer.min_confidence")):
+        with pytest.raises(ConfigError, match=what):
+            LocalizerConfig(**kw)
+    with pytest.raises(ConfigError, match="a stage is a name"):
+        StageConfig(7)
+    assert LocalizerConfig(frames=np.int64(2), min_confidence=1).frames == 2  # numpy ints, ints for floats
+
+
+def test_localize_map_reports_the_index_time_for_a_retriever_without_a_map_index():
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+
+    pose, window, grid, inputs = _one_road_case()
+    r = Localizer(resolve("fast", {"retriever.name": "descriptors", "calibration": "none"})[1]).localize_map(
+        inputs, window, grid)
+    assert r.timings["index"] == 0.0 and "total" in r.timings
