@@ -137,9 +137,18 @@ def get(kind: str, name: str) -> Entry:
 
 def create(kind: str, name: str, options: Mapping[str, Any] | None = None) -> Any:
     """Instantiate stage ``name`` of ``kind`` with ``options`` (unknown keys raise)."""
+    from . import stages
+
     entry = get(kind, name)
     cfg = from_mapping(entry.cls.Config, options or {}, where=f"{kind}[{name}]")
-    return entry.cls(cfg)
+    stage = entry.cls(cfg)
+    protocol = {"segmenter": stages.Segmenter, "retriever": stages.Retriever, "aligner": stages.Aligner}[kind]
+    if not isinstance(stage, protocol):  # a misnamed method failed at the first sample, after the map's index
+        lacks = [m for m in ("segment", "prepare", "retrieve", "align")
+                 if hasattr(protocol, m) and not callable(getattr(stage, m, None))]
+        raise ConfigError(f"{kind} '{name}' ({entry.source}: {_qualified(entry.cls)}) lacks the method(s) "
+                          f"{', '.join(lacks)} of the {kind} protocol (bevclassic.stages.{protocol.__name__})")
+    return stage
 
 
 def option_ranges(cls: type, prefix: str = "") -> dict[str, str]:
@@ -167,7 +176,10 @@ def describe(kind: str) -> list[dict]:
     out = []
     for name in available(kind):
         e = _registry[kind][name]
-        defaults = to_mapping(e.cls.Config())
+        try:
+            defaults = to_mapping(e.cls.Config())
+        except (TypeError, ValueError) as exc:  # one stage whose Config needs an option must not hide its kind
+            defaults = {"error": f"its Config cannot be built without options ({exc})"}
         out.append({"kind": kind, "name": name, "source": e.source, "summary": e.summary,
                     "config": defaults, "ranges": option_ranges(e.cls.Config)})
     return out

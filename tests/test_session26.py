@@ -478,3 +478,45 @@ def test_localize_map_reports_the_index_time_for_a_retriever_without_a_map_index
     r = Localizer(resolve("fast", {"retriever.name": "descriptors", "calibration": "none"})[1]).localize_map(
         inputs, window, grid)
     assert r.timings["index"] == 0.0 and "total" in r.timings
+
+
+# --- review26 #9, #14: a registered stage that cannot be listed or is no stage of its kind ---------------------------
+def test_a_registered_stage_missing_its_method_is_refused_when_built_and_one_needing_an_option_is_still_listed(
+        monkeypatch):
+    from dataclasses import dataclass
+
+    import pytest
+
+    from bevclassic import registry
+    from bevclassic.errors import ConfigError
+
+    monkeypatch.setattr(registry, "_registry", {k: dict(v) for k, v in registry._registry.items()})
+
+    @registry.register("aligner", "test-typo", source="tests")
+    class Typo:
+        @dataclass(frozen=True)
+        class Config:
+            x: int = 1
+
+        def __init__(self, config):
+            self.config = config
+
+        def aling(self, query, window, grid, candidate):  # misnamed
+            raise AssertionError
+
+    @registry.register("aligner", "test-needs-model", source="tests")
+    class NeedsModel:
+        @dataclass(frozen=True)
+        class Config:
+            model_path: str
+
+        def __init__(self, config):
+            self.config = config
+
+        def align(self, query, window, grid, candidate):
+            raise AssertionError
+
+    with pytest.raises(ConfigError, match="aligner 'test-typo' .* lacks the method.s. align of the aligner protocol"):
+        registry.create("aligner", "test-typo")
+    listed = {d["name"]: d for d in registry.describe("aligner")}
+    assert "correlation" in listed and "cannot be built without options" in listed["test-needs-model"]["config"]["error"]
