@@ -248,8 +248,8 @@ class LocalizationResult:
     accepted: bool | None = None
 
     def __repr__(self) -> str:
-        # the default printed every field in a notebook: the retrieval's cell scores and debug arrays,
-        # the aligned candidates' debug, the query raster (17 KB); the big fields go by their sizes
+        # short enough for a notebook: the retrieval's cell scores and debug arrays, the aligned candidates'
+        # debug and the query raster (17 KB together) go by their sizes
         pose = "None" if self.pose is None else (f"({self.pose.x:.2f}, {self.pose.y:.2f}, "
                                                  f"yaw {math.degrees(self.pose.yaw):.1f} deg)")
         scores = getattr(self.retrieval, "cell_scores", None)
@@ -343,7 +343,7 @@ class Localizer:
             from .presets import DEFAULT_PRESET, preset
 
             config = preset(DEFAULT_PRESET)
-        if isinstance(config, str):  # "expected a mapping of options, got 'fast'" said what, not how
+        if isinstance(config, str):  # a preset's name: say how to get its options
             raise ConfigError(f"config must be a LocalizerConfig or a mapping of options, got the string "
                               f"{config!r:.60}; a preset by name is bc.Localizer(bc.preset({config!r:.40})) (or "
                               f"bc.presets.resolve for a JSON file or a run folder)")

@@ -171,7 +171,7 @@ def write_mirror(folder: str | Path, *, overwrite: bool = False, option: str = "
     :class:`~bevclassic.errors.ConfigError` names the files. A file that already holds the preset is left."""
     from ._io import atomic_write_text, check_out_dir
 
-    folder = check_out_dir(folder, option=option)  # a file there was "File exists: FILE"
+    folder = check_out_dir(folder, option=option)  # a file where the folder goes is named as such
     texts = {folder / f"{name}.json": json.dumps(cfg, indent=2) + "\n" for name, cfg in PRESETS.items()}
     if not overwrite:
         kept = []

@@ -68,8 +68,8 @@ def uncalibrated_reason(config, segmenter: str | None = None) -> str | None:
 
 
 def _stamp(path) -> tuple[int, int] | None:
-    """(mtime, size) of a table file, part of the tables' cache key: a table refitted under its name
-    in this process (a notebook re-running eval/fit_p2m.py, then evaluate) was served from the cache."""
+    """(mtime, size) of a table file, part of the tables' cache key, so that a table refitted under its name
+    in this process (a notebook re-running eval/fit_p2m.py, then evaluate) is read again."""
     try:
         st = os.stat(path)
     except OSError:
