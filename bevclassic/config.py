@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import json
 import math
 import numbers
@@ -23,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any, Iterator, Mapping
 
 from ._io import SMALL_JSON_BYTES, DuplicateKeyError, duplicate_key_message, json_loads, load_json
-from .errors import ConfigError, ConfigFileError
+from .errors import ConfigError, ConfigFileError, did_you_mean
 
 __all__ = ["from_mapping", "to_mapping", "parse_overrides", "expand_dotted", "apply_overrides", "fields_of", "Range",
            "option", "option_range", "check_options", "NAME_RULES", "load_config_json"]
@@ -264,13 +263,11 @@ def from_mapping(cls, data: Mapping | None, *, where: str = "config"):
     kwargs = {}
     for key, value in data.items():
         if key not in known:
-            close = difflib.get_close_matches(key, list(known), n=1)
             # an option of a nested group (the ecc aligner's correlation options): `corridor_reach_m` is
             # `correlation.corridor_reach_m` there, which the list of this level's keys did not say
             nested = [f"{k}.{key}" for k in known if isinstance(hints.get(k), type)
                       and dataclasses.is_dataclass(hints[k]) and key in fields_of(hints[k])]
-            hint = (f"; did you mean '{close[0]}'?" if close else
-                    f"; did you mean '{nested[0]}'?" if nested else "")
+            hint = did_you_mean(key, known) or (f"; did you mean '{nested[0]}'?" if nested else "")
             raise ConfigError(f"{where}: unknown key '{key}'{hint} (valid: {', '.join(sorted(known))})")
         kwargs[key] = _coerce(_merge_onto_default(known[key], value), hints[key], f"{where}.{key}")
         _check_range(kwargs[key], known[key], hints[key], f"{where}.{key}")

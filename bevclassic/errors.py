@@ -61,3 +61,12 @@ class WorkerDiedError(BevError, RuntimeError):
 
 class MissingExtraError(BevError, ImportError):
     """An optional dependency is not installed; the message names the extra."""
+
+
+def did_you_mean(name, choices, *, cutoff: float = 0.6) -> str:
+    """``"; did you mean 'x'?"`` for the choice closest to ``name`` (difflib, at ``cutoff``), else ``""``: the one
+    hint of every "unknown name" error."""
+    import difflib
+
+    close = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=cutoff)
+    return f"; did you mean '{close[0]}'?" if close else ""

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Mapping
 
 from .config import apply_overrides, expand_dotted, load_config_json
-from .errors import ConfigError
+from .errors import ConfigError, did_you_mean
 
 __all__ = ["DEFAULT_PRESET", "PRESETS", "DESCRIPTIONS", "preset", "resolve", "write_mirror"]
 
@@ -90,11 +90,7 @@ DESCRIPTIONS: dict[str, str] = {
 def preset(name: str) -> dict:
     """A deep copy of preset ``name``; unknown names raise ConfigError listing the choices."""
     if name not in PRESETS:
-        import difflib
-
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f"; did you mean '{close[0]}'?" if close else ""
-        raise ConfigError(f"unknown preset '{name}'{hint} (available: {', '.join(PRESETS)})")
+        raise ConfigError(f"unknown preset '{name}'{did_you_mean(name, PRESETS)} (available: {', '.join(PRESETS)})")
     return copy.deepcopy(PRESETS[name])
 
 

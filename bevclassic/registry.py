@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 from .config import from_mapping, to_mapping
-from .errors import ConfigError
+from .errors import ConfigError, did_you_mean
 
 __all__ = ["KINDS", "register", "get", "create", "available", "plugin_errors", "describe",
            "load_plugins", "query_resolutions", "map_resolutions", "option_ranges"]
@@ -127,11 +127,8 @@ def available(kind: str) -> list[str]:
 def get(kind: str, name: str) -> Entry:
     entries = _entries(kind)
     if name not in entries:
-        import difflib
-
-        close = difflib.get_close_matches(name, list(entries), n=1)
-        hint = f"; did you mean '{close[0]}'?" if close else ""
-        raise ConfigError(f"unknown {kind} '{name}'{hint} (available: {', '.join(sorted(entries))})")
+        raise ConfigError(f"unknown {kind} '{name}'{did_you_mean(name, entries)} (available: "
+                          f"{', '.join(sorted(entries))})")
     return entries[name]
 
 

@@ -73,6 +73,7 @@ import numpy as np
 
 from .._checks import is_finite_number
 from ..config import check_options, option
+from ..errors import did_you_mean
 from ..geometry import EgoFrame, MapFrame, Pose2D, wrap_angle
 from ..grid import SearchGrid
 from ..raster import CLASSES, MARKING_CLASSES, BEVRaster, MapRaster
@@ -791,11 +792,8 @@ class CorrelationAligner:
                 raise ValueError("hypotheses, final_hypotheses and batch must be >= 1")
             for k, v in self.class_weights.items():
                 if k not in CLASSES:  # a misspelt class would keep weight 1 without a word
-                    import difflib
-
-                    close = difflib.get_close_matches(str(k), CLASSES, n=1)
-                    hint = f"; did you mean '{close[0]}'?" if close else ""
-                    raise ValueError(f"class_weights: unknown class {k!r}{hint} (classes: {', '.join(CLASSES)})")
+                    raise ValueError(f"class_weights: unknown class {k!r}{did_you_mean(k, CLASSES)} (classes: "
+                                     f"{', '.join(CLASSES)})")
                 if not is_finite_number(v) or v < 0:  # check_options has checked the range, not the type
                     raise ValueError(f"class_weights[{k!r}] must be a number >= 0, got {v!r}")
             if not any(self.class_weights.get(c, 1.0) > 0 for c in CLASSES):

@@ -10,7 +10,7 @@ from typing import Iterator, Mapping, Sequence
 import numpy as np
 
 from .._io import SMALL_JSON_BYTES, WRITE_LOCK, check_not_empty, load_json, not_a_file, read_jsonl
-from ..errors import DatasetError, InputError
+from ..errors import DatasetError, InputError, did_you_mean
 from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
 from ..raster import (CLASSES, BEVRaster, MapRaster, bitmask_header_problem, check_raster_size, decode_bitmask,
@@ -174,11 +174,8 @@ class Dataset:
         if isinstance(sample_id, int) and not isinstance(sample_id, bool):  # ds[0]: a test author's first guess
             hint = f"; ids are strings (the sample at index {sample_id} is dataset.samples[{sample_id}])"
         else:  # a typo of a field engineer: as the config keys' "did you mean"
-            import difflib
-
             ids = list(self._by_id) if len(self._by_id) <= _ID_HINT_MAX else []
-            close = difflib.get_close_matches(str(sample_id), ids, n=1, cutoff=0.8)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
+            hint = did_you_mean(sample_id, ids, cutoff=0.8)
         raise UnknownSampleError(f"no sample with id {sample_id!r}{hint}", file=self.root / "samples.jsonl", key="id")
 
     @property
