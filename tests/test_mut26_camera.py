@@ -200,6 +200,18 @@ def test_warp_weights_by_hand_and_mask():
     assert np.all(vm.rgb[mask] == 0)
 
 
+def test_luminance_at_the_threshold_is_observed():
+    frame = EgoFrame((120, 120), 0.5)
+    cam = _cam(pitch=8.0)
+    base = warp_camera(_grey(128), cam, frame, config=IPMConfig(max_range_m=29.0, min_luminance=0.0))
+    lum = float(np.float32(128) / np.float32(255))  # the grey image's luminance, blurred or not
+    at = warp_camera(_grey(128), cam, frame, config=IPMConfig(max_range_m=29.0, min_luminance=lum))
+    assert base.valid.sum() > 100
+    np.testing.assert_array_equal(at.valid, base.valid)
+    above = warp_camera(_grey(128), cam, frame, config=IPMConfig(max_range_m=29.0, min_luminance=lum + 1e-6))
+    assert not above.valid.any()
+
+
 def test_geometry_cache_stays_bounded():
     frame = EgoFrame((8, 8), 0.5)
     cam = _cam()
@@ -377,8 +389,9 @@ def test_noise_sigma_of_gaussian_noise_and_a_ramp():
     rng = np.random.default_rng(3)
     g = 0.5 + rng.normal(0, 0.05, (200, 200))
     assert noise_sigma(g) == pytest.approx(0.05, rel=0.05)
-    ramp = (np.arange(4)[:, None] * 0.1 + np.arange(4)[None, :] * 0.05).astype(np.float32)
-    assert noise_sigma(ramp) < 1e-6  # a linear image has no residual away from its border
+    # linear down the rows: no response on the middle row; the reflected border rows respond (2e-3 x'' = 4e-3)
+    img = (np.arange(3)[:, None] * (np.arange(20)[None, :] ** 2) * 1e-3).astype(np.float32)
+    assert noise_sigma(img) < 1e-6
 
 
 def _ipm(rgb_value, views_dist, gains):
@@ -395,7 +408,7 @@ def _ipm(rgb_value, views_dist, gains):
 def test_camera_quality_by_hand():
     flat = [np.full((20, 20, 3), 100, np.uint8)] * 2  # no noise: the 0.002 floor
     # brightness 0.01 over noise 0.002 = snr 5 -> (5 - 3) / (8 - 3) = 0.4; nearest camera at 10 m: range weight 1
-    cq = camera_quality(_ipm(0.01, (30.0, 10.0), [1.0, 1.0]), flat, max_range_m=35.0)
+    cq = camera_quality(_ipm(0.01, (10.0, 30.0), [1.0, 1.0]), flat, max_range_m=35.0)
     np.testing.assert_allclose(cq.snr, 5.0, rtol=1e-5)
     np.testing.assert_allclose(cq.distance, 10.0)
     np.testing.assert_allclose(cq.quality, 0.4, rtol=1e-5)

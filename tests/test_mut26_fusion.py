@@ -124,5 +124,5 @@ def test_lidar_on_another_canvas_is_resampled(recorded):
     fine = EgoFrame((20, 20), 0.5)
     out = fuse_lidar_camera(FRAME, context=None, lidar=_lidar(fine), points=_points())
     assert out.lidar.frame == FRAME and recorded["rasters"]["lidar"].frame == FRAME
-    with pytest.raises(ValueError, match="points"):
+    with pytest.raises(ValueError, match="needs the lidar.s points"):
         fuse_lidar_camera(FRAME, context=None, lidar=_lidar())
