@@ -376,3 +376,31 @@ def test_zebra_stop_bar_and_dividers_by_hand():
     four = Road(pts, s, 14.0, 4, 2.0, "arterial", 0, 1)
     lines = tmod._dividers(four, "solid", 5.0, 35.0, _rng())
     assert sorted({round(d[0, 1], 2) for d in lines}) == [-3.5, 0.0, 3.5]
+
+
+# ---------------------------------------------------------------- the dataset writer
+
+
+def test_dataset_history_is_rendered_at_the_odometry_pose(tmp_path):
+    from bevclassic.dataset import Dataset
+    from bevclassic.raster import render_query
+    from bevclassic.synth import make_town, write_dataset
+
+    town = make_town(5, size_m=450.0, resolution=1.0)  # the window must exceed twice the 200 m prior
+    s = write_dataset(tmp_path / "d", seed=3, samples=6, level="clean", frames=3, town=town, window_m=450.0,
+                      query_m=40.0, resolution=1.0, step_m=4.0)
+    assert s.frames == 3 and s.night <= 4
+    ds = Dataset(tmp_path / "d")
+    m = ds.load_map(ds.samples[0].map)
+    for smp in ds:
+        cur = ds.load_query(smp)
+        hist = list(ds.load_history(smp))
+        # oldest first, 8 m then 4 m behind along the road (a chord of a bend is shorter; drift 1.5 % a step)
+        d = [math.hypot(rel.x, rel.y) for _, rel in hist]
+        assert 6.0 < d[0] < 8.3 and 3.0 < d[1] < 4.2, d
+        for hq, rel in hist:
+            at = render_query(m, smp.pose @ rel, hq.frame)
+            v = hq.valid & at.valid
+            differ = np.mean((hq.layers > 0.5)[:, v] != (at.layers > 0.5)[:, v])
+            moved = np.mean((hq.layers > 0.5)[:, v] != (cur.layers > 0.5)[:, v])
+            assert differ < 0.02 and differ < moved, (smp.id, differ, moved)
