@@ -404,3 +404,19 @@ def test_dataset_history_is_rendered_at_the_odometry_pose(tmp_path):
             differ = np.mean((hq.layers > 0.5)[:, v] != (at.layers > 0.5)[:, v])
             moved = np.mean((hq.layers > 0.5)[:, v] != (cur.layers > 0.5)[:, v])
             assert differ < 0.02 and differ < moved, (smp.id, differ, moved)
+
+
+def test_a_sweep_with_rings_is_stored_as_nuscenes_bin(tmp_path):
+    from types import SimpleNamespace
+
+    from bevclassic.synth.dataset import _write_sweep
+
+    xyz = np.arange(12, dtype=float).reshape(4, 3)
+    with_ring = SimpleNamespace(xyz=xyz, intensity=np.ones(4), ring=np.array([0, 1, 2, 3]))
+    rec = _write_sweep(tmp_path, "s/a.bin", with_ring)
+    assert rec["lidar_format"] == "nuscenes_bin"
+    stored = np.fromfile(tmp_path / "s/a.bin", "<f4").reshape(4, 5)
+    np.testing.assert_array_equal(stored[:, 4], [0, 1, 2, 3])
+    np.testing.assert_array_equal(stored[:, :3], xyz)
+    rec = _write_sweep(tmp_path, "s/b.bin", SimpleNamespace(xyz=xyz, intensity=None, ring=None))
+    assert rec["lidar_format"] == "kitti_bin" and np.fromfile(tmp_path / "s/b.bin", "<f4").size == 16
