@@ -68,6 +68,25 @@ def test_chord_counts_both_ways_from_the_point():
     assert _deg(road_heading(plaza, FRAME, C)) == pytest.approx(20.0, abs=2.6)
 
 
+def _rect(x0, y0, x1, y1):
+    yy, xx = np.meshgrid(np.arange(FRAME.shape[0]), np.arange(FRAME.shape[1]), indexing="ij")
+    px, py = (xx + 0.5) * 0.5, 200.0 - (yy + 0.5) * 0.5
+    return (px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)
+
+
+def test_a_short_wide_crossing_road_does_not_turn_the_axis():
+    # within 30 m: a 20 m wide road north-south over +-25 m outweighs a 4 m road east-west (eigenvalue ratio ~2,
+    # not a clear road), while the longest chord runs east-west (60 m each way against 25)
+    m = _rect(C[0] - 10, C[1] - 25, C[0] + 10, C[1] + 25) | _rect(0, C[1] - 2, 200, C[1] + 2)
+    assert _deg(road_heading(m, FRAME, C)) == pytest.approx(0.0, abs=0.1)
+
+
+def test_principal_axis_reads_the_disc_only():
+    # a lot 39 m off diagonally lies inside the 30 m patch's square but outside its disc
+    m = _rect(0, C[1] - 2, 200, C[1] + 2) | _rect(C[0] + 25, C[1] + 25, C[0] + 30, C[1] + 30)
+    assert _deg(road_heading(m, FRAME, C)) == pytest.approx(0.0, abs=0.1)
+
+
 # ---------------------------------------------------------------- samplers
 
 
@@ -90,9 +109,10 @@ def test_on_road_inside_the_bounds_only():
 
 def test_poses_on_a_bare_road_go_both_ways_along_it():
     s = RoadSampler(_strip())
-    yaws = [sample_road_pose(s, np.random.default_rng(k), heading_noise_deg=0.0).yaw for k in range(12)]
-    assert all(abs(math.sin(y)) < 0.01 for y in yaws)  # the axis of the strip, within 0.5 deg near its ends
-    assert {math.cos(y) > 0 for y in yaws} == {True, False}
+    poses = [sample_road_pose(s, np.random.default_rng(k), heading_noise_deg=0.0) for k in range(12)]
+    assert all(abs(math.sin(p.yaw)) < 0.01 for p in poses)  # the axis of the strip, within 0.5 deg near its ends
+    inner = [p.yaw for p in poses if 30.0 < p.x < 170.0]  # where the axis is exactly 0 (mod pi)
+    assert len(inner) >= 6 and {math.cos(y) > 0 for y in inner} == {True, False}
 
 
 def test_poses_on_a_lane_follow_its_direction_with_lateral_noise():
@@ -141,3 +161,24 @@ def test_from_map_argument_checks():
         check_cell_m(50.0, 0.5, "per-sample")
     with pytest.raises(ValueError, match="frames"):
         build_from_map(_strip(), "/nonexistent/never", samples=1, frames=MAX_FRAMES + 1)
+
+
+def test_from_map_history_is_rendered_at_the_earlier_pose(tmp_path):
+    from bevclassic.dataset import Dataset
+    from bevclassic.vector.rasterize import render_vector_query
+
+    feats = [make_area([(0, 95), (80, 95), (80, 105), (0, 105)], id="r", cls="drivable_area")]
+    for k, (x0, x1) in enumerate(((5, 10), (20, 22), (31, 39), (47, 48), (60, 71))):  # irregular kerbside lots
+        feats.append(make_area([(x0, 105), (x1, 105), (x1, 109), (x0, 109)], id=f"w{k}", cls="walkway"))
+    vmap = VectorMap(tuple(feats), source="m.json")
+    build_from_map(vmap, tmp_path / "d", samples=4, frames=3, step_m=5.0, window_m=60.0, max_offset_m=10.0,
+                   query_m=20.0, resolution=0.5, seed=2)
+    ds = Dataset(tmp_path / "d")
+    for s in ds:
+        cur = ds.load_query(s)
+        for hq, rel in ds.load_history(s):
+            at = render_vector_query(vmap, s.pose @ rel, hq.frame)
+            v = hq.valid & at.valid
+            differ = np.mean((hq.layers > 0.5)[:, v] != (at.layers > 0.5)[:, v])
+            moved = np.mean((hq.layers > 0.5)[:, v] != (cur.layers > 0.5)[:, v])
+            assert differ < 0.01 and moved > 2 * differ, (s.id, differ, moved)
