@@ -11,7 +11,7 @@ from bevclassic.synth import make_town
 
 @pytest.fixture(scope="module")
 def town():
-    return make_town(5, size_m=1000.0, resolution=1.0)  # arterials of 10.5 and 12 m, nine roundabouts
+    return make_town(7, size_m=1000.0, resolution=1.0)  # arterials of 12 m among them, many roundabouts
 
 
 def _degree(town):
