@@ -2,8 +2,6 @@
 distinct values so that a swapped column shows, the notes of compare_notes at their boundaries."""
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from bevclassic import report as R
@@ -163,7 +161,6 @@ def test_compare_notes_at_their_boundaries():
     full = _metrics()
     full["splits"]["overall"] = _split(integrity=_integrity(10))
     assert R.compare_notes([_run("a"), _run("b", full)]) == []
-    assert math.isclose(200 / 30 * 2, 13.333, rel_tol=1e-3)
 
 
 @pytest.mark.parametrize("n", [3])

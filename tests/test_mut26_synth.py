@@ -11,7 +11,6 @@ import pytest
 
 from bevclassic.geometry import EgoFrame, MapFrame, Pose2D
 from bevclassic.raster import CLASSES, BEVRaster, MapRaster
-from bevclassic.synth import corrupt as cmod
 from bevclassic.synth import town as tmod
 from bevclassic.synth.corrupt import CLEAN, LEVELS, corrupt, for_context
 from bevclassic.synth.poses import (OdometryNoise, _locate, odometry_rel_poses, sample_drive_pose,
@@ -218,17 +217,15 @@ def _road(points, start, end, width=7.0, lanes=2):
 def _town(roads, nodes, bounds=(0.0, 0.0, 200.0, 100.0), roundabouts=None):
     frame = MapFrame(bounds, 1.0)
     layers = np.zeros((len(CLASSES),) + frame.shape, bool)
-    xy = frame.pixel_centers_world() if hasattr(frame, "pixel_centers_world") else None
     h, w = frame.shape
     yy, xx = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     cx, cy = bounds[0] + xx + 0.5, bounds[3] - yy - 0.5  # north-up pixel centres
     pts = np.stack([cx.ravel(), cy.ravel()], -1)
-    for r in roads:
-        from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree
 
+    for r in roads:
         d, _ = cKDTree(r.points).query(pts)
         layers[CLASSES.index("drivable_area")] |= (d <= r.width / 2 + 0.5).reshape(h, w)
-    del xy
     z = np.zeros(frame.shape, np.float32)
     return Town(MapRaster(layers, CLASSES, frame), z, z.copy(), np.zeros(frame.shape, bool), frame, tuple(roads),
                 np.asarray(nodes, float), roundabouts or {})
@@ -366,7 +363,8 @@ def test_zebra_stop_bar_and_dividers_by_hand():
     bar = tmod._stop_bar(road, 20.0, 1)  # traffic moving +x keeps right: the bar spans y -0.2 .. -3.2
     np.testing.assert_allclose(bar, [[20.0, -0.2], [20.0, -3.2]])
     one = Road(pts, s, 4.0, 1, 2.0, "lane", 0, 1)
-    np.testing.assert_allclose(tmod._stop_bar(one, 20.0, -1), [[20.0, -1.8], [20.0, 1.8]], atol=1e-12)  # the whole width
+    # one lane: the whole width
+    np.testing.assert_allclose(tmod._stop_bar(one, 20.0, -1), [[20.0, -1.8], [20.0, 1.8]], atol=1e-12)
     assert len(tmod._dividers(road, "solid", 5.0, 35.0, _rng())) == 1
     double = tmod._dividers(road, "double", 5.0, 35.0, _rng())
     assert sorted(round(d[0, 1], 2) for d in double) == [-0.25, 0.25]
