@@ -520,3 +520,17 @@ def test_a_registered_stage_missing_its_method_is_refused_when_built_and_one_nee
         registry.create("aligner", "test-typo")
     listed = {d["name"]: d for d in registry.describe("aligner")}
     assert "correlation" in listed and "cannot be built without options" in listed["test-needs-model"]["config"]["error"]
+
+
+# --- mut26: write_dataset refuses a window it cannot draw before it writes anything --------------------------------
+def test_write_dataset_refuses_a_window_it_cannot_draw_before_writing(tmp_path):
+    import pytest
+
+    from bevclassic.synth import write_dataset
+
+    for window, what in ((400.0, "wider than twice the position error"), (600.0, "larger than the town"),
+                         (450.3, "pixel"), (float("nan"), "positive number")):
+        out = tmp_path / f"w{window}"
+        with pytest.raises(ValueError, match=what):
+            write_dataset(out, seed=3, samples=1, town_size_m=500.0, window_m=window)
+        assert not out.exists()  # was dataset.json, the map and samples.jsonl.part, then max_offset_m's error

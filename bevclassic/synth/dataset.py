@@ -32,6 +32,7 @@ dataset can be regenerated exactly.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -42,7 +43,7 @@ from .._io import atomic_write_text
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import MissingExtraError
 from ..geometry import EgoFrame
-from .search_window import perturbed_window, sample_rng
+from .search_window import PAPER_MAX_OFFSET_M, perturbed_window, sample_rng
 from ..raster import CLASSES
 from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context
 from .poses import OdometryNoise, odometry_rel_poses, sample_drive_pose, trajectory_back
@@ -108,6 +109,21 @@ def _camera_hook():
     return simulate_cameras, write_camera_files
 
 
+def _check_window(window_m, town: Town, resolution: float) -> None:
+    """The search window every sample draws (``perturbed_window``): a whole number of pixels, wider than twice the
+    paper's position error (the truth lies up to that far from its centre) and no wider than the town."""
+    if isinstance(window_m, bool) or not isinstance(window_m, (int, float, np.floating, np.integer)) or not (
+            math.isfinite(window_m) and window_m > 0):
+        raise ValueError(f"window_m must be a positive number of metres, got {window_m!r:.40}")
+    EgoFrame.square(float(window_m), resolution)  # ValueError: not a whole number of pixels
+    if window_m <= 2 * PAPER_MAX_OFFSET_M:
+        raise ValueError(f"window_m {window_m:g} m must be wider than twice the position error of +-"
+                         f"{PAPER_MAX_OFFSET_M:g} m (the truth would fall outside the window)")
+    x0, y0, x1, y1 = town.bounds
+    if window_m > min(x1 - x0, y1 - y0) + 1e-9:
+        raise ValueError(f"window_m {window_m:g} m is larger than the town ({x1 - x0:g} m x {y1 - y0:g} m)")
+
+
 def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 1,
                   sensors: Sequence[str] = (), town_size_m: float = 1000.0, window_m: float = 500.0,
                   style: str = "organic", query_m: float = 100.0, resolution: float = 0.5,
@@ -166,6 +182,7 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
     camera = _camera_hook() if "camera" in sensors else None
     out = Path(out)
     town = town if town is not None else make_town(seed, size_m=town_size_m, resolution=resolution, style=style)
+    _check_window(window_m, town, resolution)  # before anything is written: the first sample's window failed
     qframe = EgoFrame.square(query_m, resolution)
     odo = OdometryNoise()
     n_night = n_rain = 0

@@ -24,10 +24,10 @@ A town is generated in two steps:
                   carparks and their 6 m access driveways (carparks are drivable
                   surface, as in nuScenes)
    ped_crossing   zebra crossings at ~55 % of junction arms and mid-block on ~35 %
-                  of streets longer than 120 m: 0.5 m stripes (0.6 m gaps) running
+                  of streets longer than 120 m: one-pixel stripes every 1.1 m running
                   along the road, 3-4 m deep, spanning the road
    walkway        sidewalks 2-4 m wide on both sides (none on ~15 % of minor roads)
-   stop_line      0.4 m transverse bars across the incoming half of the road at
+   stop_line      0.5 m transverse bars across the incoming half of the road at
                   junction approaches (all minor approaches of a junction with an
                   arterial, ~50 % elsewhere), behind the crossing; both sides of a
                   mid-block crossing
@@ -603,7 +603,7 @@ def _dashes(points, s, s0, s1, dash, gap, phase=0.0):
 
 def _zebra(road: Road, s0: float, s1: float) -> list[np.ndarray]:
     """Zebra stripes (2-point polylines) across ``road`` between arclengths s0 < s1:
-    0.5 m stripes (one pixel line each) every 1.1 m, running along the road."""
+    one-pixel stripes (0.5 m at the default 0.5 m/px) every 1.1 m, running along the road."""
     c, t = road.point_at(0.5 * (s0 + s1))
     nrm = np.array([-t[1], t[0]])
     depth = s1 - s0
