@@ -73,7 +73,7 @@ CHECKED_BY_CONSUMER = None
 NAME_RULES: tuple[tuple[re.Pattern, Range | None], ...] = tuple((re.compile(p), r) for p, r in (
     (r"^options$", CHECKED_BY_CONSUMER),
     (r"^(ground_z_m|ego_box_m|marking_margin_m|min_channel_area_m2)$", ANY),
-    (r"(^|_)(fraction|fill)$|^ratio$|^min_valid_fraction$|^top_k_margin$", UNIT),
+    (r"(^|_)(fraction|fill)$|^ratio$", UNIT),
     (r"(^|_)resolutions?$|^size_m$|^query_size_m$|^(range_)?step_m$|^stride_m$|_step_deg$"
      r"|^heading_steps_deg$|^scales$|^cell_m$|^sigma_d$|^lr$|^epsilon$", POSITIVE),
     (r"^(rotations|rotation_chunk|supersample|fine_factor|batch|batch_size|epochs|rings|n_azimuth|dim"

@@ -147,7 +147,7 @@ def _coarse_rival_poses(result, pose: Pose2D) -> list[Pose2D]:
         if float(c.score) < top - RIVAL_COARSE_GAP:
             break  # candidates come best first: the rest scored even lower
         q = c.pose
-        if q is None or not all(math.isfinite(v) for v in (q.x, q.y, q.yaw)):
+        if q is None:  # (a Pose2D is finite: its constructor refuses NaN and infinities)
             continue
         turn = abs(math.degrees(wrap_angle(q.yaw - pose.yaw)))
         if q.distance(pose) <= LOCAL_RADIUS_M - RIVAL_SEARCH_M and min(turn, 180.0 - turn) <= RIVAL_DEG:
@@ -313,8 +313,6 @@ def evidence(result, window) -> Evidence:
         surf0 = (al.debug or {}).get("level0_best_surface")
         if surf0 is not None and np.isnan(np.asarray(surf0, float)).any():
             return Evidence({}, (), "integrity: the fine stage's score surface holds NaN")
-    if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.yaw)):
-        return Evidence({}, (), "integrity: the pose is not finite")
     feats = {**MISSING, **_query_features(result.query, result.frames_used), **_coarse_features(result, pose)}
     fine, rivals = _fine_features(result, pose)
     prep = _prepared(result.query, window)
