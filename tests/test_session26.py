@@ -534,3 +534,29 @@ def test_write_dataset_refuses_a_window_it_cannot_draw_before_writing(tmp_path):
         with pytest.raises(ValueError, match=what):
             write_dataset(out, seed=3, samples=1, town_size_m=500.0, window_m=window)
         assert not out.exists()  # was dataset.json, the map and samples.jsonl.part, then max_offset_m's error
+
+
+# --- probe26: a Lanelet2 element giving one tag key twice ----------------------------------------------------------
+def test_a_lanelet2_tag_given_twice_is_refused_naming_its_second_line(tmp_path):
+    import pytest
+
+    from bevclassic.errors import InputError
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    osm = tmp_path / "dup.osm"
+    osm.write_text("""<?xml version="1.0"?>
+<osm version="0.6">
+  <node id="1" lat="49.0" lon="8.4"/>
+  <node id="2" lat="49.0001" lon="8.4"/>
+  <way id="10">
+    <nd ref="1"/>
+    <nd ref="2"/>
+    <tag k="type" v="line_thin"/>
+    <tag k="subtype" v="dashed"/>
+    <tag k="subtype" v="solid"/>
+  </way>
+</osm>
+""")
+    with pytest.raises(InputError, match=r"dup\.osm:10, key 'way 10\.subtype': tag 'subtype' given twice "
+                                         r"\('dashed', 'solid'\)"):
+        read_lanelet2(osm)

@@ -246,10 +246,9 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                 lats.append(float(el.get("lat")))
                 lons.append(float(el.get("lon")))
             elif el.tag == "way":
-                ways[el.get("id")] = ({t.get("k"): t.get("v") for t in el.findall("tag")},
-                                      [nd.get("ref") for nd in el.findall("nd")])
+                ways[el.get("id")] = (_tags(el, path), [nd.get("ref") for nd in el.findall("nd")])
             else:
-                relations[el.get("id")] = ({t.get("k"): t.get("v") for t in el.findall("tag")},
+                relations[el.get("id")] = (_tags(el, path),
                                            [(m.get("role"), m.get("ref"), m.get("type")) for m in el.findall("member")])
             el.clear()
             if root is not None:
@@ -257,6 +256,23 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
     except ET.ParseError as e:
         raise InputError(f"malformed OSM XML ({e})", file=path, line=e.position[0]) from None
     return (ids, lats, lons), ways, relations, deleted
+
+
+def _tags(el, path: Path) -> dict:
+    """An element's tags; one key given twice (``subtype`` ``dashed`` and ``solid``) is refused naming the second
+    tag's line, as the OpenStreetMap reader does: a dict kept the last value without a word."""
+    pairs = [(t.get("k"), t.get("v")) for t in el.findall("tag")]
+    tags = dict(pairs)
+    if len(tags) == len(pairs):
+        return tags
+    from .osm import _second_tag_line
+
+    keys = [k for k, _ in pairs]
+    k = next(key for i, key in enumerate(keys) if key in keys[:i])
+    eid = el.get("id")
+    raise InputError(f"tag {k!r} given twice ({', '.join(repr(v) for key, v in pairs if key == k)}): an element has "
+                     f"one value a key, and readers differ on which one counts", file=path,
+                     line=_second_tag_line(path, el.tag, str(eid), k), key=f"{el.tag} {eid}.{k}")
 
 
 def _given_twice(path: Path, element: str, eid: str) -> InputError:
