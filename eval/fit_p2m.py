@@ -279,15 +279,20 @@ def default_data() -> str:
     return str(REPO.parent / "shared" / "data")
 
 
+def add_data_options(ap: argparse.ArgumentParser) -> None:
+    """--data, --work and --workers, as the fitting scripts of the p_2m tables share them."""
+    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or default_data(),
+                    help="real data folder (default: BEVCLASSIC_DATA, else ../shared/data or ../../shared/data)")
+    ap.add_argument("--work", default=str(REPO / "runs" / "p2m"))
+    ap.add_argument("--workers", type=int, default=1, help="processes (one set each); default 1")
+
+
 def main(argv=None) -> int:
     import _common  # eval/'s scaffold; here, not at the top: tests load this file by path
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--family", nargs="+", default=["fast", "lidar"], choices=sorted(SETS))
-    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or default_data(),
-                    help="real data folder (default: BEVCLASSIC_DATA, else ../shared/data or ../../shared/data)")
-    ap.add_argument("--work", default=str(REPO / "runs" / "p2m"))
-    ap.add_argument("--workers", type=int, default=1, help="processes (one set each); default 1")
+    add_data_options(ap)
     ap.add_argument("--fresh", action="store_true", help="recompute the cached feature tables")
     ap.add_argument("--reuse-features", action="store_true",
                     help="reuse cached feature tables even if the code changed (development only: a "

@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from fit_p2m import FOLDS, PRESET, REPO, SETS, _code_hash, _git_commit, build, default_data
+from fit_p2m import FOLDS, PRESET, SETS, _code_hash, _git_commit, add_data_options, build
 
 #: the tuning pool beside fit_p2m's sets: (name, kind, level, seed, samples, frames)
 POOL = {
@@ -149,10 +148,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--family", nargs="+", default=["fast", "lidar"], choices=sorted(POOL))
-    ap.add_argument("--data", default=os.environ.get("BEVCLASSIC_DATA") or default_data(),
-                    help="real data folder (default: BEVCLASSIC_DATA, else ../shared/data or ../../shared/data)")
-    ap.add_argument("--work", default=str(REPO / "runs" / "p2m"))
-    ap.add_argument("--workers", type=int, default=1, help="processes (one set each); default 1")
+    add_data_options(ap)
     ap.add_argument("--out", default=None, help="folder of the tables (default: bevclassic/calibration)")
     args = ap.parse_args(argv)
     _common.setup_process()
