@@ -560,3 +560,28 @@ def test_a_lanelet2_tag_given_twice_is_refused_naming_its_second_line(tmp_path):
     with pytest.raises(InputError, match=r"dup\.osm:10, key 'way 10\.subtype': tag 'subtype' given twice "
                                          r"\('dashed', 'solid'\)"):
         read_lanelet2(osm)
+
+
+# --- eval/fit_p2m_hypotheses.py: the fit recovers a known recalibration ------------------------------------------
+def test_the_hypotheses_fit_recovers_a_known_recalibration_and_keeps_it_only_where_it_helps():
+    import numpy as np
+    from _eval_modules import load_eval
+
+    fit = load_eval("fit_p2m_hypotheses")
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0.01, 0.5, 20000)
+    truth = fit.platt(p, -1.5, 0.6)  # a table three to five times too sure of its hypotheses
+    y = (rng.random(p.size) < truth).astype(float)
+    a, b = fit.fit_platt(p, y)
+    assert abs(a + 1.5) < 0.2 and abs(b - 0.6) < 0.1  # (20,000 draws: a few hundredths either way)
+    sets = [f"s{i}" for i in range(10)]
+    tables = [{"set": s, "hypotheses": [{"p": float(pi), "p_answer": 1.0, "error_m": 0.5 if yi else 50.0}
+                                        for pi, yi in zip(p[i::10], y[i::10])]} for i, s in enumerate(sets)]
+    got = fit.fit_family(tables)
+    assert got["keep"] and got["cv_recalibrated"]["log_loss"] < got["cv_table"]["log_loss"]
+    assert abs(got["cv_recalibrated"]["mean_p"] - y.mean()) < 0.01
+    honest = [{"set": t["set"], "hypotheses": [dict(h, error_m=0.5 if rng.random() < h["p"] else 50.0)
+                                               for h in t["hypotheses"]]} for t in tables]
+    assert abs(fit.fit_family(honest)["slope"] - 1.0) < 0.1  # a calibrated table: the map is near the identity
+    folds = fit.folds_of(["a", "b", "a", "c", "b"])
+    assert folds[0] == folds[2] and folds[1] == folds[4]
