@@ -401,8 +401,8 @@ def _check_config(out: Path, record: dict) -> tuple[list[str], dict]:
                 raise ConfigError(f"{path} cannot be read ({why}), so nothing tells which dataset and config "
                                   f"wrote {pred.name}; resuming could mix results. Use a new --out folder (or "
                                   f"delete {CONFIG_FILE} to take {pred.name} as this run's)")
-        if old is not None and old.get("dataset") == record["dataset"] and _recorded_before_resolving(
-                old.get("localizer"), record["localizer"]):
+        if old is not None and old.get("dataset") == record["dataset"] and not old.get("options_resolved") and (
+                _recorded_before_resolving(old.get("localizer"), record["localizer"])):
             notes.append(f"{path} was written before bevclassic recorded every stage option: its earlier lines are "
                          "taken as run with today's defaults, which it cannot confirm")
         elif old is not None and (old.get("localizer") != record["localizer"]
@@ -434,8 +434,8 @@ def _check_config(out: Path, record: dict) -> tuple[list[str], dict]:
 
 
 def _recorded_before_resolving(old, new: Mapping) -> bool:
-    """Whether a run folder's recorded localizer ``old`` is one written before records held every stage option
-    (options as given) that resolves, today, to ``new``."""
+    """Whether a run folder's recorded localizer ``old``, written before records held every stage option (options
+    as given; such a record lacks ``options_resolved``), resolves today to ``new``."""
     from .localizer import LocalizerConfig
 
     if not isinstance(old, Mapping) or old == new:
@@ -620,8 +620,9 @@ def evaluate(dataset_dir: str | Path, out: str | Path, config: Mapping | None = 
         # call's config.json, or a call stopped while it drew its plots, did read as a finished run
         call = {"id": uuid.uuid4().hex[:16], "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         pred_path = out / PREDICTIONS_FILE
-        record = {"preset": label, "localizer": cfg, "call": call, "dataset": str(Path(args.dataset_dir).resolve()),
-                  "limit": args.limit, "bevclassic": __version__, "versions": {**versions(), **p2m_tables(cfg)}}
+        record = {"preset": label, "localizer": cfg, "options_resolved": True, "call": call,
+                  "dataset": str(Path(args.dataset_dir).resolve()), "limit": args.limit, "bevclassic": __version__,
+                  "versions": {**versions(), **p2m_tables(cfg)}}
         if foreign and pred_path.is_file() and _holds_foreign_lines(pred_path):
             # marked in the same write as the config: a first call stopped before it read those lines (a bad
             # line, a Ctrl-C) left a config.json without the mark, and later calls scored them as this preset's
@@ -855,7 +856,8 @@ MAX_PRESET_CHANGES = 12
 
 
 def preset_changes(label: str, cfg: Mapping) -> list[str]:
-    """``key=value`` (as ``--set`` spells them) of every option in which ``cfg`` differs from the built-in preset
+    """``key=value`` (the key as ``--set`` spells it, the value as the resolved config holds it: ``60.0`` for
+    ``--set ...=60`` on a float option) of every option in which ``cfg`` differs from the built-in preset
     ``label`` names; [] when it is that preset, or ``label`` names none. A stage of another name is said by its
     name alone (its options are another stage's). A run with ``--set`` is recorded under its preset's name, and
     its report and eval-compare's row read as the preset's own."""

@@ -124,7 +124,7 @@ class LocalizerConfig:
         # the ranges and choices above, for a config built directly too (from_mapping checks a mapping's)
         check_options(self, "localizer")
         # a blank path is refused: Path("") is the working directory
-        if not isinstance(self.calibration, str) or not self.calibration.strip():
+        if not self.calibration.strip():  # (a str: check_options above)
             raise ConfigError(f"localizer.calibration: must be 'auto', 'none' or the path of a p_2m table, got "
                               f"{self.calibration!r}")
         if self.calibration not in ("auto", "none"):
@@ -376,9 +376,10 @@ class Localizer:
         content = auto._content(inputs.query is not None, inputs.sensors)
         if not test(*content):
             given = [what for what, has in zip(("a query raster", "sensors.lidar", "sensors.cameras"), content) if has]
+            hint = (" (segmenter 'query' or 'auto' localizes a BEV query raster)"
+                    if content[0] and name in auto.SENSOR_SEGMENTERS else "")
             raise InputError(f"the '{name}' segmenter needs {needs}; these inputs give "
-                             f"{' and '.join(given) or 'nothing it can use'} (segmenter 'query' or 'auto' localizes "
-                             "a BEV query raster)")
+                             f"{' and '.join(given) or 'nothing it can use'}{hint}")
 
     def _bev_from_sensors(self, query: bool, sensors) -> bool:
         """Whether the segmenter builds a sample's BEV (with or without a query raster) from its sensors."""
@@ -471,7 +472,10 @@ class Localizer:
             reasons = "; ".join(f"#{a.rank} {a.alignment.reason}" for a in aligned)
             return finish(False, None, f"alignment: {reasons}", 0.0, aligned, None)
         best = aligned[chosen].alignment
-        if not best.confidence >= self.config.min_confidence:  # NaN too: an undefined confidence is no support
+        if math.isnan(best.confidence):  # an undefined confidence supports nothing, whatever min_confidence is
+            return finish(False, None, "declined: the aligner's confidence is undefined (NaN)", best.confidence,
+                          aligned, chosen)
+        if best.confidence < self.config.min_confidence:
             return finish(False, None, f"declined: confidence {best.confidence:.3f} < min_confidence "
                                        f"{self.config.min_confidence:.3f}", best.confidence, aligned, chosen)
         return finish(True, best.pose, "", best.confidence, aligned, chosen)

@@ -149,14 +149,45 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
     # whether or not the base spelled the old stage's name (its options stay as given: a derived option, such
     # as the place search's noise table of the channels, is derived again from what the overrides change)
     try:
-        base = LocalizerConfig.from_mapping(base).to_mapping()
+        named = LocalizerConfig.from_mapping(base)
+        if source is not None:
+            named.resolved()  # its stages' options too (what a preset file mostly holds)
+        base = named.to_mapping()
     except ConfigError as e:  # the file's own options, before any override: name the file
         if source is None:
             raise
         raise ConfigError(f"{source}: {e}") from None
-    # dotted keys, as the message above and --set spell them
-    merged = apply_overrides(base, expand_dotted(overrides or {}))
+    overrides = expand_dotted(overrides or {})  # dotted keys, as the message above and --set spell them
+    merged = apply_overrides(_without_replaced(base, overrides), overrides)
     return label, LocalizerConfig.from_mapping(merged).resolved()
+
+
+def _without_replaced(base: Mapping, overrides: Mapping) -> dict:
+    """``base`` without the stage options whose value is a plain mapping that ``overrides`` sets: such an option is
+    replaced whole (README, "Options and output"), also on a run folder's record, which writes every option out
+    (merged into it, ``channels.walkway=0.5`` kept five channels the same override on the preset drops). The place
+    search's noise table is merged channel by channel by its Config, so it stays."""
+    import typing
+
+    from . import registry
+
+    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in base.items()}
+    for kind in ("segmenter", "retriever", "aligner"):
+        given, stage = overrides.get(kind), out.get(kind)
+        if not (isinstance(given, Mapping) and isinstance(given.get("options"), Mapping)
+                and isinstance(stage, Mapping) and isinstance(stage.get("options"), Mapping)):
+            continue
+        if given.get("name", stage.get("name")) != stage.get("name"):
+            continue  # a renamed stage starts from the override alone (apply_overrides)
+        try:
+            hints = typing.get_type_hints(registry.get(kind, stage["name"]).cls.Config)
+        except (ConfigError, TypeError, NameError):
+            continue
+        plain = {k for k in given["options"] if k != "place_noise" and k in hints
+                 and (hints[k] is dict or typing.get_origin(hints[k]) in (dict, Mapping))}
+        if plain:
+            out[kind] = dict(stage, options={k: v for k, v in stage["options"].items() if k not in plain})
+    return out
 
 
 def write_mirror(folder: str | Path, *, overwrite: bool = False, option: str = "folder") -> list[Path]:

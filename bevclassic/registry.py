@@ -173,12 +173,12 @@ def describe(kind: str) -> list[dict]:
     out = []
     for name in available(kind):
         e = _registry[kind][name]
+        row = {"kind": kind, "name": name, "source": e.source, "summary": e.summary}
         try:
-            defaults = to_mapping(e.cls.Config())
+            row["config"] = to_mapping(e.cls.Config())
         except (TypeError, ValueError) as exc:  # one stage whose Config needs an option must not hide its kind
-            defaults = {"error": f"its Config cannot be built without options ({exc})"}
-        out.append({"kind": kind, "name": name, "source": e.source, "summary": e.summary,
-                    "config": defaults, "ranges": option_ranges(e.cls.Config)})
+            row["config"], row["config_error"] = {}, f"its Config cannot be built without options ({exc})"
+        out.append({**row, "ranges": option_ranges(e.cls.Config)})
     return out
 
 

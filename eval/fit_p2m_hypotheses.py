@@ -69,8 +69,14 @@ def _collect(job) -> dict:
     from _common import setup_process
 
     setup_process()
+    import hashlib
+
+    from bevclassic import integrity
+
     cache = work / "hypotheses" / f"{family}_{spec[0]}.json"
-    code = _code_hash()
+    # the hypotheses' p_2m are the table's: a refitted table (a JSON file, outside the code's hash) scores anew
+    table = (integrity.CALIBRATION_DIR / f"{family}.json").read_bytes()
+    code = _code_hash() + ":" + hashlib.sha1(table).hexdigest()[:12]
     if cache.is_file():
         old = json.loads(cache.read_text())
         if old.get("code") == code:

@@ -158,7 +158,6 @@ def test_a_p2m_table_with_numbers_that_cannot_give_a_probability_is_refused_nami
 
     good = json.loads((CALIBRATION_DIR / "lidar.json").read_text())  # the one with an isotonic map
     P2MModel.from_dict(good)
-    k = len(good["features"])
 
     def edited(path, value):
         d = copy.deepcopy(good)
@@ -179,7 +178,6 @@ def test_a_p2m_table_with_numbers_that_cannot_give_a_probability_is_refused_nami
         d = edited(path, value)
         with pytest.raises(ConfigError, match=what.replace(".", r"\.")):
             P2MModel.from_dict(d, where="t.json")
-    assert k == len(good["mean"])
 
 
 # --- review26 #8: an aligner's confidence ---------------------------------------------------------------------------
@@ -219,7 +217,7 @@ def test_an_aligner_confidence_outside_0_1_is_refused_naming_the_aligner_and_nan
             loc.localize(inputs, window, grid)
     loc.aligner = _FixedAligner(float("nan"))  # was an ok pose whatever min_confidence said
     r = loc.localize(inputs, window, grid)
-    assert not r.ok and r.pose is None and "declined: confidence nan" in r.reason
+    assert not r.ok and r.pose is None and "confidence is undefined (NaN)" in r.reason
     loc.aligner = _FixedAligner(0.75)
     r = loc.localize(inputs, window, grid)
     assert r.ok and r.confidence == 0.75
@@ -332,9 +330,16 @@ def test_a_run_folder_made_under_another_default_is_not_resumed_and_an_old_recor
     path.write_text(json.dumps(rec))
     with pytest.raises(ConfigError, match="different dataset or localizer config"):
         bc.evaluate(tmp_path / "d", out, plots=False)
-    # a record written before every option was (options as given): resumed, saying what it cannot confirm
+    # a resolved record that lacks an option a later commit added: refused, not taken for an old record
+    rec["localizer"]["aligner"]["options"]["seed_margin"] = 0.03
+    del rec["localizer"]["aligner"]["options"]["corridor_reach_m"]
+    path.write_text(json.dumps(rec))
+    with pytest.raises(ConfigError, match="different dataset or localizer config"):
+        bc.evaluate(tmp_path / "d", out, plots=False)
+    # a record written before every option was (options as given, no options_resolved): resumed, with a note
     for kind in ("segmenter", "retriever", "aligner"):
         rec["localizer"][kind]["options"] = {}
+    del rec["options_resolved"]
     path.write_text(json.dumps(rec))
     notes = []
     run = bc.evaluate(tmp_path / "d", out, plots=False, on_note=notes.append)
@@ -415,7 +420,10 @@ def test_a_preset_files_bad_option_names_the_file(tmp_path):
     from bevclassic.errors import ConfigError
     from bevclassic.presets import resolve
 
-    for body, what in (({"frames": 0}, "frames: 0 is out of range"), ({"base": 1}, "unknown key 'base'")):
+    for body, what in (({"frames": 0}, "frames: 0 is out of range"), ({"base": 1}, "unknown key 'base'"),
+                       ({"aligner": {"name": "correlation", "options": {"seed_margn": 0.1}}},
+                        "unknown key 'seed_margn'"),
+                       ({"retriever": {"name": "pyramidd"}}, "unknown retriever 'pyramidd'")):
         path = tmp_path / "p1.json"
         path.write_text(json.dumps(body))
         with pytest.raises(ConfigError, match=rf"^{path}: .*{what}"):
@@ -519,7 +527,7 @@ def test_a_registered_stage_missing_its_method_is_refused_when_built_and_one_nee
     with pytest.raises(ConfigError, match="aligner 'test-typo' .* lacks the method.s. align of the aligner protocol"):
         registry.create("aligner", "test-typo")
     listed = {d["name"]: d for d in registry.describe("aligner")}
-    assert "correlation" in listed and "cannot be built without options" in listed["test-needs-model"]["config"]["error"]
+    assert "correlation" in listed and "cannot be built without options" in listed["test-needs-model"]["config_error"]
 
 
 # --- mut26: write_dataset refuses a window it cannot draw before it writes anything --------------------------------
@@ -585,3 +593,15 @@ def test_the_hypotheses_fit_recovers_a_known_recalibration_and_keeps_it_only_whe
     assert abs(fit.fit_family(honest)["slope"] - 1.0) < 0.1  # a calibrated table: the map is near the identity
     folds = fit.folds_of(["a", "b", "a", "c", "b"])
     assert folds[0] == folds[2] and folds[1] == folds[4]
+
+
+# --- review26b #11: one --set means one thing on a preset and on a run folder recorded from it ----------------------
+def test_a_mapping_option_set_on_a_run_record_is_replaced_whole_as_on_its_preset():
+    from bevclassic.presets import resolve
+
+    record = resolve("fast")[1]  # what a run folder's config.json holds: every option written out
+    for over in ({"retriever.options.channels.walkway": 0.5}, {"retriever.options.coarse_rotations": 72},
+                 {"retriever.options.place_noise.carpark_area": [[0.3, 0.3, 1.0]] * 5}):
+        assert resolve(record, over)[1] == resolve("fast", over)[1], over
+    assert resolve(record, {"retriever.options.channels.walkway": 0.5})[1]["retriever"]["options"]["channels"] == {
+        "walkway": 0.5}  # README: the mapping is replaced whole (it kept five channels merged into the record)
