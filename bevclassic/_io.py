@@ -158,6 +158,14 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
 MAX_LINE_BYTES = 64 * 2 ** 20
 
 
+def raw_lines(path: str | Path) -> Iterator[tuple[int, bytes]]:
+    """(line number, bytes) of each line of a file, read up to ``MAX_LINE_BYTES + 1`` bytes at a time: a longer
+    line comes as pieces of that size (the first one longer than the cap), so memory stays bounded however long a
+    line is. The one line loop of the JSON-lines readers and scans."""
+    with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
+        yield from enumerate(iter(lambda: f.readline(MAX_LINE_BYTES + 1), b""), 1)
+
+
 def read_jsonl(path: str | Path, *, error: type[InputError] = DatasetError) -> Iterator[tuple[int, Any]]:
     """Yield (line number, parsed object) for each non-blank line of a JSON-lines file (samples.jsonl,
     predictions.jsonl); a missing file, a line too long, non-UTF-8 bytes or bad JSON raise ``error`` naming the
@@ -165,27 +173,25 @@ def read_jsonl(path: str | Path, *, error: type[InputError] = DatasetError) -> I
     path = Path(path)
     if not path.is_file():
         raise error(not_a_file(path), file=path)
-    with open(path, "rb") as f:  # bytes, so that a non-UTF-8 byte is named by its own line
-        cap = MAX_LINE_BYTES
-        for i, raw in enumerate(iter(lambda: f.readline(cap + 1), b""), 1):
-            if len(raw) > cap:
-                raise error(f"line longer than {cap} bytes: not a JSON-lines file?", file=path, line=i)
-            if i == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a byte-order mark some editors write
-                raw = raw[3:]
-            try:
-                text = raw.decode("utf-8")
-            except UnicodeDecodeError as e:
-                raise error(f"not UTF-8 text ({e.reason} at byte {e.start + 1})", file=path, line=i) from None
-            if not text.strip():
-                continue
-            try:
-                yield i, json_loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
-            except DuplicateKeyError as e:
-                raise error(duplicate_key_message(e), file=path, line=i, key=e.duplicate_key) from None
-            except json.JSONDecodeError as e:
-                raise error(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
-            except RecursionError:
-                raise error("JSON nested too deeply", file=path, line=i) from None
+    for i, raw in raw_lines(path):
+        if len(raw) > MAX_LINE_BYTES:
+            raise error(f"line longer than {MAX_LINE_BYTES} bytes: not a JSON-lines file?", file=path, line=i)
+        if i == 1 and raw.startswith(b"\xef\xbb\xbf"):  # a byte-order mark some editors write
+            raw = raw[3:]
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise error(f"not UTF-8 text ({e.reason} at byte {e.start + 1})", file=path, line=i) from None
+        if not text.strip():
+            continue
+        try:
+            yield i, json_loads(text.rstrip("\r\n"))  # the newline would move errors to "column 1"
+        except DuplicateKeyError as e:
+            raise error(duplicate_key_message(e), file=path, line=i, key=e.duplicate_key) from None
+        except json.JSONDecodeError as e:
+            raise error(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
+        except RecursionError:
+            raise error("JSON nested too deeply", file=path, line=i) from None
 
 
 # --- atomic rewrite -----------------------------------------------------------------------

@@ -59,7 +59,7 @@ import numpy as np
 
 from ._checks import is_finite_number
 from ._io import (FolderLock, atomic_write_bytes, atomic_write_text, check_out_dir, entries_besides_locks, json_loads,
-                  MAX_LINE_BYTES, listing, read_jsonl)
+                  MAX_LINE_BYTES, listing, raw_lines, read_jsonl)
 from .dataset import Dataset, Sample, unread_classes_problem
 from .predictions import DIGEST_KEY, Prediction, PredictionWriter, read_predictions
 from .errors import ConfigError, DatasetError, InputError, WorkerDiedError
@@ -450,11 +450,9 @@ def _holds_foreign_lines(path: Path) -> bool:
     """Whether a predictions file holds a line bevclassic did not write (its lines carry ``DIGEST_KEY``): a text
     scan that stops at the first such line, and reads no line as JSON, so a bad line cannot stop it."""
     key = f'"{DIGEST_KEY}"'.encode()
-    cap = MAX_LINE_BYTES
-    with open(path, "rb") as fh:  # lines read up to the readers' cap: a 400 MB line took 895 MB here
-        for line in iter(lambda: fh.readline(cap + 1), b""):
-            if len(line) > cap or (not line.isspace() and key not in line):  # read_jsonl then names a long one
-                return True
+    for _, line in raw_lines(path):  # lines read up to the readers' cap: a 400 MB line took 895 MB here
+        if len(line) > MAX_LINE_BYTES or (not line.isspace() and key not in line):  # read_jsonl names a long one
+            return True
     return False
 
 

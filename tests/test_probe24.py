@@ -214,7 +214,10 @@ def test_scan_for_foreign_lines_reads_no_line_past_the_readers_cap(tmp_path, mon
 
     from bevclassic import evaluation as E
 
-    monkeypatch.setattr(E, "MAX_LINE_BYTES", 2 ** 20, raising=False)  # the readers' 64 MB, scaled down
+    import bevclassic._io as IO
+
+    for mod in (E, IO):  # the readers' 64 MB, scaled down (the scan reads through _io.raw_lines)
+        monkeypatch.setattr(mod, "MAX_LINE_BYTES", 2 ** 20)
     p = tmp_path / "predictions.jsonl"
     with open(p, "wb") as f:
         f.write(b'{"id": "x", "pad": "' + b"a" * (24 * 2 ** 20) + b'"}\n')
