@@ -252,8 +252,7 @@ class LocalizationResult:
         # debug and the query raster (17 KB together) go by their sizes
         pose = "None" if self.pose is None else (f"({self.pose.x:.2f}, {self.pose.y:.2f}, "
                                                  f"yaw {math.degrees(self.pose.yaw):.1f} deg)")
-        scores = getattr(self.retrieval, "cell_scores", None)
-        cells = "x".join(str(v) for v in getattr(scores, "shape", ())) or "no"
+        cells = "x".join(str(v) for v in np.shape(self.retrieval.cell_scores)) or "no"
         query = "None" if self.query is None else "x".join(str(v) for v in self.query.layers.shape)
         p_2m = "None" if self.p_2m is None else f"{self.p_2m:.3f}"
         return (f"LocalizationResult(ok={self.ok}, pose={pose}, p_2m={p_2m}, accepted={self.accepted}, "
