@@ -32,12 +32,13 @@ import numpy as np
 
 from .geometry import Pose2D, angle_diff
 from .grid import SearchGrid
+from .metrics import WITHIN_M
 
 __all__ = ["FINE_LOSSES", "FOUND_M", "STAGES", "pose_errors", "seeds_hold", "searched", "fine_loss", "truth_probe",
            "window_search_verdict", "brief", "tally"]
 
-#: a pose within this distance of the truth is found (the issue's R@2 m)
-FOUND_M = 2.0
+#: a pose within this distance of the truth is found (the issue's R@2 m, p_2m's event)
+FOUND_M = WITHIN_M
 #: a hypothesis is "the truth's basin" within this distance and heading of the truth: the
 #: finer levels refine +-8 m around it, so a level-0 peak this close can still reach the truth
 BASIN_M, BASIN_DEG = 4.0, 10.0

@@ -60,6 +60,8 @@ HEADING_DEG: tuple[float, ...] = (1.0, 3.0, 5.0)
 SPLITS: tuple[str, ...] = ("overall", "day", "night", "rain")
 P_THRESHOLDS: tuple[float, ...] = (0.5, 0.9, 0.99)
 ECE_BINS = 10
+#: the event p_2m gives the probability of: a pose within this distance of the truth (also R@2 m)
+WITHIN_M = 2.0
 #: a pose this far off with p_2m >= 0.9 is "sure and wrong"
 SURE_P, WRONG_M = 0.9, 10.0
 
@@ -92,12 +94,12 @@ class SampleScore:
     def hypothesis_within_2m(self) -> bool:
         """Some hypothesis lies within 2 m of the truth (the answer may still be wrong)."""
         t = self.truth
-        return t is not None and any(math.hypot(h.pose.x - t.x, h.pose.y - t.y) <= 2.0
+        return t is not None and any(math.hypot(h.pose.x - t.x, h.pose.y - t.y) <= WITHIN_M
                                      for h in self.hypotheses)
 
     @property
     def within_2m(self) -> bool:
-        return self.pose_error_m <= 2.0
+        return self.pose_error_m <= WITHIN_M
 
     @property
     def top1(self) -> bool:

@@ -29,7 +29,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .metrics import SampleScore
+from .metrics import WITHIN_M, SampleScore
 from .predictions import Prediction
 from .report import number_text, pct
 
@@ -142,7 +142,7 @@ def robustness(path: Path, scores: Sequence[SampleScore], *, bins: int = 8) -> P
         for a, b in zip(edges[:-1], edges[1:]):
             sel = (off >= a) & (off <= b) if b == edges[-1] else (off >= a) & (off < b)
             if sel.any():
-                r2.append(float(np.mean(err[sel] <= 2.0)))
+                r2.append(float(np.mean(err[sel] <= WITHIN_M)))
         ax2 = ax.twinx()
         ax2.plot(xs, r2, "s--", color="tab:orange", ms=4)
         ax2.set_ylim(0, 1.05)
