@@ -950,9 +950,8 @@ class _IndexCache:
 
     def shared_of(self, maps: Sequence[str], max_maps: int) -> list[str]:
         """The first ``max_maps`` of ``maps`` (in order, each once) whose index is saved."""
-        from .mapindex import one_sample_map
-
-        return [m for m in dict.fromkeys(maps) if not one_sample_map(self.uses, m)][:max_maps]
+        shared = set(self.shared)
+        return [m for m in dict.fromkeys(maps) if m in shared][:max_maps]
 
     def key(self, map_rel: str) -> str:
         from .mapindex import index_key
@@ -1212,14 +1211,14 @@ def finish_run(out: Path, ds: Dataset, preds: Mapping[str, Prediction], *, ids: 
     if metrics["splits"]["overall"].get("integrity"):
         from .integrity import uncalibrated_reason
         from .localizer import LocalizerConfig
-
         from .segmentation.auto import plan
 
         cfg = LocalizerConfig.from_mapping(config)
         why = uncalibrated_reason(cfg)
         if not why:  # auto chooses per sample: its camera BEVs are rated by a table fitted on none
             cameras = plan(cfg.segmenter.name, [ds[i] for i in ids])[0].get("camera", 0)
-            why = cameras and f"{cameras} of {len(ids)} samples: {uncalibrated_reason(cfg, 'camera')}"
+            if cameras:
+                why = f"{cameras} of {len(ids)} samples: {uncalibrated_reason(cfg, 'camera')}"
         if why:  # the paper's ORB / SIFT baselines: the table's features are the correlation aligner's
             metrics["p_2m_uncalibrated"] = why
     if wall_s is not None and new:

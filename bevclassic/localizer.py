@@ -153,14 +153,12 @@ class LocalizerConfig:
 def _stage_options(kind: str, name: str, options: Mapping) -> dict:
     """A stage's options with its Config's defaults filled; as given where its Config cannot say itself (a
     plugin whose Config does not survive to_mapping / from_mapping)."""
-    from .config import from_mapping as stage_config
-
     cls = registry.get(kind, name).cls.Config
     # (auto's options for the sensor segmenters it may hand a sample to stay as given: auto builds at once
     # each one whose options are given, and a query-raster run must not build, nor be refused by, a camera's)
-    full = to_mapping(stage_config(cls, options, where=f"{kind}[{name}]"))
+    full = to_mapping(from_mapping(cls, options, where=f"{kind}[{name}]"))
     try:
-        same = to_mapping(stage_config(cls, full, where=f"{kind}[{name}]")) == full
+        same = to_mapping(from_mapping(cls, full, where=f"{kind}[{name}]")) == full
     except (ConfigError, TypeError, ValueError):
         same = False
     return full if same else dict(options)
@@ -371,13 +369,12 @@ class Localizer:
         name = self.config.segmenter.name
         if name not in auto.NEEDS:
             return  # a plugin: its own segment() says what it lacks
-        needs, test = auto.NEEDS[name]
-        content = auto._content(inputs.query is not None, inputs.sensors)
-        if not test(*content):
+        if not auto.runs_on(name, inputs.query is not None, inputs.sensors):
+            content = auto._content(inputs.query is not None, inputs.sensors)  # (has query, lidar, cameras)
             given = [what for what, has in zip(("a query raster", "sensors.lidar", "sensors.cameras"), content) if has]
             hint = (" (segmenter 'query' or 'auto' localizes a BEV query raster)"
                     if content[0] and name in auto.SENSOR_SEGMENTERS else "")
-            raise InputError(f"the '{name}' segmenter needs {needs}; these inputs give "
+            raise InputError(f"the '{name}' segmenter needs {auto.NEEDS[name][0]}; these inputs give "
                              f"{' and '.join(given) or 'nothing it can use'}{hint}")
 
     def _bev_from_sensors(self, query: bool, sensors) -> bool:

@@ -111,7 +111,11 @@ def fit_platt(p: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 
 
 def platt(p: np.ndarray, a: float, b: float) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-(a + b * _logit(p))))
+    """The recalibration as the localizer applies it (``integrity.HypothesisCorrection``), of each of ``p``."""
+    from bevclassic.integrity import HypothesisCorrection
+
+    corr = HypothesisCorrection(a, b)
+    return np.array([corr(float(x)) for x in np.ravel(p)]).reshape(np.shape(p))
 
 
 def log_loss(q: np.ndarray, y: np.ndarray) -> float:

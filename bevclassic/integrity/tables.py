@@ -171,9 +171,8 @@ class HypothesisCorrection:
     """``p -> sigmoid(intercept + slope logit(p))``: the p_2m of a hypothesis as the table gives it, recalibrated.
 
     The table is fitted on answers. A runner-up's evidence is the answer's with the one gap that made it a
-    runner-up swapped, so the table, read on it, rates a hypothesis three to five times too likely (tuning:
-    hypotheses at p_2m 0.2 lie within 2 m of the truth about one time in fifteen). Fitted by
-    ``eval/fit_p2m_hypotheses.py`` on tuning hypotheses; monotone, so it keeps their order."""
+    runner-up swapped, so the table, read on it, rates a hypothesis too likely (``trust_notes.md``, session 26).
+    Fitted by ``eval/fit_p2m_hypotheses.py`` on tuning hypotheses; monotone, so it keeps their order."""
 
     intercept: float
     slope: float

@@ -73,23 +73,27 @@ def choose(query: bool, sensors: Mapping | None) -> str | None:
     return None
 
 
+def runs_on(name: str, query: bool, sensors: Mapping | None) -> bool:
+    """Whether built-in segmenter ``name`` (one of :data:`NEEDS`) can make a BEV of inputs with (or without) a
+    query raster and these ``sensors``."""
+    return NEEDS[name][1](*_content(query, sensors))
+
+
 def plan(name: str, samples: Sequence) -> tuple[dict[str, int], list, str]:
     """For segmenter ``name`` over dataset samples: ({segmenter used: samples}, the samples
     it cannot run on, what it needs in words). A segmenter this module does not know
     (a plugin) is assumed to serve every sample."""
     if name not in NEEDS:
         return {name: len(samples)}, [], "its inputs"
-    needs, test = NEEDS[name]
     counts: dict[str, int] = {}
     lacking = []
     for s in samples:
-        content = _content(s.query is not None, s.sensors)
-        if not test(*content):
+        if not runs_on(name, s.query is not None, s.sensors):
             lacking.append(s)
             continue
         used = choose(s.query is not None, s.sensors) if name == "auto" else name
         counts[used] = counts.get(used, 0) + 1
-    return counts, lacking, needs
+    return counts, lacking, NEEDS[name][0]
 
 
 @register("segmenter", "auto")
