@@ -386,15 +386,17 @@ def test_far_rivals_give_the_coarse_and_the_latest_frame_s_gaps(monkeypatch):
     assert out["coarse_gap"] == pytest.approx(0.1)
     assert out["latest_drop"] == pytest.approx(0.2)
     assert out["latest_gap"] == pytest.approx(-0.05)
-    assert [(p.x, s, src) for p, s, src in rivals] == [(101.0, 0.7, "coarse")]
+    # the look-alike's own latest-frame gap, seen from it: its 0.65 against the answer's 0.6
+    assert [(p.x, s, src, pytest.approx(g)) for p, s, src, g in rivals] == [(101.0, 0.7, "coarse", 0.05)]
 
 
 def test_with_one_frame_the_latest_gap_is_the_coarse_gap(monkeypatch):
     far = Pose2D(100.0, 0.0, 0.0)
     monkeypatch.setattr(IF, "_coarse_rival_poses", lambda result, pose: [far])
     _stub_peaks(monkeypatch, {("Q", 100.0, 0.0): (0.9, far)})
-    out, _ = IF._rival_features(NS(latest=None), None, Pose2D(0.0, 0.0, 0.0), "Q", 0.8)
+    out, rivals = IF._rival_features(NS(latest=None), None, Pose2D(0.0, 0.0, 0.0), "Q", 0.8)
     assert out == {"coarse_gap": pytest.approx(-0.1), "latest_gap": pytest.approx(-0.1)}
+    assert [(s, pytest.approx(g)) for _, s, _, g in rivals] == [(0.9, 0.1)]  # the rival's own gap, seen from it
 
 
 def _stub_evidence(monkeypatch, *, local=None, local_rivals=(), far=None, far_rivals=(), fine=None, rivals=()):
@@ -419,7 +421,8 @@ def test_each_runner_up_becomes_a_hypothesis_seen_from_itself(monkeypatch):
     result = _stub_evidence(
         monkeypatch, local={"local_peak": 0.8, "slide_gap": 0.05, "flip_gap": 0.03},
         local_rivals=[(slide, 0.75, "slide"), (flip, 0.77, "flip"), (weak, 0.7, "slide")],
-        far={"coarse_gap": 0.06, "latest_gap": 0.04}, far_rivals=[(look, 0.74, "coarse"), (low, 0.7, "coarse")],
+        far={"coarse_gap": 0.06, "latest_gap": 0.04},
+        far_rivals=[(look, 0.74, "coarse", 0.03), (low, 0.7, "coarse", None)],
         fine={"final_score": 0.6, "rival_gap": 0.05}, rivals=[(cell, 0.55, "cell (1, 2)"), (poor, 0.5, "refined")])
     ev = IF.evidence(result, None)
     assert ev.problem == ""
@@ -432,7 +435,7 @@ def test_each_runner_up_becomes_a_hypothesis_seen_from_itself(monkeypatch):
     assert p == flip and gap == -0.03 and f["flip_gap"] == pytest.approx(-0.03) and f["slide_gap"] == 0.05
     p, f, gap = got["coarse"]
     assert p == look and gap == -0.06 and f["local_peak"] == 0.74
-    assert f["coarse_gap"] == pytest.approx(-0.06) and f["latest_gap"] == -0.04  # the latest frame's view turned
+    assert f["coarse_gap"] == pytest.approx(-0.06) and f["latest_gap"] == 0.03  # its own latest-frame gap
     p, f, gap = got["cell (1, 2)"]
     assert p == cell and gap == -0.05 and f["final_score"] == 0.55 and f["rival_gap"] == pytest.approx(-0.05)
     assert f["local_peak"] == pytest.approx(0.75)  # the answer's local peak moved by the rival's gap

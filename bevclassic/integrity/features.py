@@ -174,6 +174,10 @@ def _rival_features(result, window, pose: Pose2D, prep, local_peak: float) -> tu
     (0 with one frame); ``latest_gap``: the latest frame's score at the answer minus its
     best at the coarse rivals (``coarse_gap`` with one frame). History frames carry their
     own odometry error: a fused pose the latest frame does not prefer is less certain.
+
+    Each rival comes as ``(pose, score, "coarse", latest_gap)``, the last its own latest-frame
+    gap seen from it (its latest score minus the answer's; its ``score - local_peak`` with
+    one frame; None where the latest frame was not measured there).
     """
     rivals = []
     for q in _coarse_rival_poses(result, pose):
@@ -181,23 +185,23 @@ def _rival_features(result, window, pose: Pose2D, prep, local_peak: float) -> tu
         if math.isfinite(score) and _differs(at, pose):
             rivals.append((at, score))
     out = {}
-    far = [(p, s, "coarse") for p, s in rivals]
     if rivals:
         out["coarse_gap"] = float(np.clip(local_peak - max(s for _, s in rivals), -1.0, 1.0))
     lprep = _prepared(result.latest, window) if result.latest is not None else None
     if lprep is None:
         if "coarse_gap" in out:
             out["latest_gap"] = out["coarse_gap"]
-        return out, far
+        return out, [(p, s, "coarse", float(np.clip(s - local_peak, -1.0, 1.0))) for p, s in rivals]
     here, _ = _peak_near(lprep, window, pose.x, pose.y, (pose.yaw,), NEAR_M)
     if not math.isfinite(here):
-        return out, far
+        return out, [(p, s, "coarse", None) for p, s in rivals]
     out["latest_drop"] = float(np.clip(local_peak - here, -1.0, 1.0))
     there = [_peak_near(lprep, window, p.x, p.y, (p.yaw,), NEAR_M)[0] for p, _ in rivals]
-    there = [t for t in there if math.isfinite(t)]
-    if there:
-        out["latest_gap"] = float(np.clip(here - max(there), -1.0, 1.0))
-    return out, far
+    seen = [t for t in there if math.isfinite(t)]
+    if seen:
+        out["latest_gap"] = float(np.clip(here - max(seen), -1.0, 1.0))
+    return out, [(p, s, "coarse", float(np.clip(t - here, -1.0, 1.0)) if math.isfinite(t) else None)
+                 for (p, s), t in zip(rivals, there)]
 
 
 def _final_states(alignment) -> list[tuple[Pose2D, float]]:
@@ -339,12 +343,11 @@ def evidence(result, window) -> Evidence:
             continue
         f = dict(feats, **{gap_key: score - feats["local_peak"], "local_peak": score})
         hyps.append((p, src, f, score - feats["local_peak"]))
-    for p, score, src in far_rivals:
+    for p, score, src, lgap in far_rivals:
         gap = score - feats["local_peak"]
         if gap < -HYPOTHESIS_GAP:
             continue
-        # seen from the look-alike, the latest frame's preference is reversed (when it was measured)
-        lgap = -far["latest_gap"] if "latest_gap" in far else MISSING["latest_gap"]
+        lgap = MISSING["latest_gap"] if lgap is None else lgap
         f = dict(feats, coarse_gap=gap, latest_gap=lgap, local_peak=score)
         hyps.append((p, src, f, gap))
     if "final_score" in fine:

@@ -1,0 +1,43 @@
+"""Session 27, lead: each far look-alike hypothesis reads its own latest-frame gap (review26 #5)."""
+from __future__ import annotations
+
+from types import SimpleNamespace as NS
+
+import pytest
+
+from bevclassic.geometry import Pose2D
+from bevclassic.integrity import features as IF
+
+
+def _stub(monkeypatch, rivals, peaks, latest_prep):
+    monkeypatch.setattr(IF, "_coarse_rival_poses", lambda result, pose: rivals)
+    monkeypatch.setattr(IF, "_peak_near", lambda prep, window, x, y, yaws, r: peaks[(prep, x, y)])
+    monkeypatch.setattr(IF, "_prepared", lambda query, window, resolution=1.0: latest_prep)
+
+
+def test_a_look_alike_that_is_not_the_best_rival_keeps_its_own_latest_frame_gap(monkeypatch):
+    answer, a, b = Pose2D(0.0, 0.0, 0.0), Pose2D(100.0, 0.0, 0.0), Pose2D(-100.0, 0.0, 0.0)
+    _stub(monkeypatch, [a, b], {
+        ("Q", 100.0, 0.0): (0.78, a), ("Q", -100.0, 0.0): (0.75, b),
+        ("L", 0.0, 0.0): (0.60, answer), ("L", 100.0, 0.0): (0.70, a), ("L", -100.0, 0.0): (0.50, b)}, "L")
+    out, rivals = IF._rival_features(NS(latest="latest"), None, answer, "Q", 0.8)
+    assert out["latest_gap"] == pytest.approx(-0.10)  # the answer against its best rival in the latest frame
+    gaps = {p.x: g for p, _, _, g in rivals}
+    # before, both read -out["latest_gap"] = +0.10: b looked as preferred by the latest frame as a
+    assert gaps == {100.0: pytest.approx(0.10), -100.0: pytest.approx(-0.10)}
+
+
+def test_with_one_frame_each_look_alike_s_latest_gap_is_its_own_coarse_gap(monkeypatch):
+    answer, a, b = Pose2D(0.0, 0.0, 0.0), Pose2D(100.0, 0.0, 0.0), Pose2D(-100.0, 0.0, 0.0)
+    _stub(monkeypatch, [a, b], {("Q", 100.0, 0.0): (0.78, a), ("Q", -100.0, 0.0): (0.75, b)}, None)
+    out, rivals = IF._rival_features(NS(latest=None), None, answer, "Q", 0.8)
+    assert out["latest_gap"] == out["coarse_gap"] == pytest.approx(0.02)
+    assert {p.x: g for p, _, _, g in rivals} == {100.0: pytest.approx(-0.02), -100.0: pytest.approx(-0.05)}
+
+
+def test_a_look_alike_the_latest_frame_did_not_score_reads_the_neutral_gap(monkeypatch):
+    answer, a = Pose2D(0.0, 0.0, 0.0), Pose2D(100.0, 0.0, 0.0)
+    _stub(monkeypatch, [a], {("Q", 100.0, 0.0): (0.78, a), ("L", 0.0, 0.0): (0.6, answer),
+                             ("L", 100.0, 0.0): (float("nan"), a)}, "L")
+    out, rivals = IF._rival_features(NS(latest="latest"), None, answer, "Q", 0.8)
+    assert "latest_gap" not in out and rivals[0][3] is None
