@@ -515,9 +515,9 @@ def _with_aligner(cfg: dict, **options) -> dict:
 
 def _answer_state(alignment):
     """(pose, score) of the last-level state the answer is (the evidence reads these)."""
-    from bevclassic import integrity
+    from bevclassic.integrity.features import _final_states
 
-    return min(integrity._final_states(alignment), key=lambda ps: ps[0].distance(alignment.pose))
+    return min(_final_states(alignment), key=lambda ps: ps[0].distance(alignment.pose))
 
 
 def test_corridor_search_takes_back_a_slid_answer(tmp_path):

@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from bevclassic import integrity
+from bevclassic.integrity import tables
 from bevclassic.geometry import Pose2D
-from bevclassic.integrity import SUM_TOLERANCE, _coherent, _differs
+from bevclassic.integrity import SUM_TOLERANCE, _coherent
+from bevclassic.integrity.features import _differs
 
 
 def test_a_flip_at_the_answer_s_place_is_a_different_pose():
@@ -61,7 +63,7 @@ def test_the_lidar_table_predicts_through_its_isotonic_map():
     d = json.loads((integrity.CALIBRATION_DIR / "lidar.json").read_text())
     rows = json.loads((integrity.CALIBRATION_DIR / "lidar_features.json").read_text())
     X = np.array(rows["rows"], float)
-    m = integrity._load(str(integrity.CALIBRATION_DIR / "lidar.json"))
+    m = tables._load(str(integrity.CALIBRATION_DIR / "lidar.json"))
     assert m.iso_x is not None
     np.testing.assert_allclose(m.predict(X), _table_by_hand(d, X), atol=1e-12)
     raw = _table_by_hand(dict(d, isotonic=None), X)

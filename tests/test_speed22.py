@@ -46,7 +46,7 @@ def _query_features_by_gather(query, frames_used):
 
 @pytest.mark.parametrize("seed", range(6))
 def test_query_features_counted_in_place_equal_the_gathered_ones(seed):
-    from bevclassic.integrity import _query_features
+    from bevclassic.integrity.features import _query_features
 
     rng = np.random.default_rng(seed)
     frame = EgoFrame.square(40.0, 0.5)

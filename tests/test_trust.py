@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from bevclassic import integrity
+from bevclassic.integrity import tables
 from bevclassic.errors import ConfigError
 from bevclassic.geometry import MapFrame, Pose2D
 from bevclassic.grid import SearchGrid
@@ -20,7 +21,7 @@ from bevclassic.stages import Alignment, SensorInput
 
 
 def _model(family: str) -> integrity.P2MModel:
-    return integrity._load(str(integrity.CALIBRATION_DIR / f"{family}.json"))
+    return tables._load(str(integrity.CALIBRATION_DIR / f"{family}.json"))
 
 
 def _typical(model) -> dict:
@@ -307,7 +308,7 @@ def test_latest_frame_is_kept_and_its_disagreement_is_measured(junction):
 
 # -- whole-map searches: the area correction ------------------------------------------------
 def test_area_correction_keeps_windows_and_only_lowers_p_over_a_city():
-    corr = integrity._load_area(str(integrity.CALIBRATION_DIR / "fast_area.json"))
+    corr = tables._load_area(str(integrity.CALIBRATION_DIR / "fast_area.json"))
     assert corr is not None and corr.meta.get("n", 0) >= 100  # fitted on whole-map tuning queries
     window = MapRaster(np.zeros((len(CLASSES), 8, 8), bool), CLASSES, MapFrame(WINDOW, 62.5))
     city = MapRaster(np.zeros((len(CLASSES), 8, 8), bool), CLASSES, MapFrame((0.0, 0.0, 5000.0, 5000.0), 625.0))
@@ -355,11 +356,11 @@ def test_malformed_area_correction_is_a_config_error(tmp_path):
     for text in ('{"slope": "x", "shift": 0}', '{"shift": 0}', '{"slope": NaN, "shift": 0}', '{"slope": 0,'):
         bad = tmp_path / "a.json"
         bad.write_text(text)
-        integrity._load_area.cache_clear()
+        tables._load_area.cache_clear()
         with pytest.raises(ConfigError):
-            integrity._load_area(str(bad))
-    integrity._load_area.cache_clear()
-    assert integrity._load_area(str(tmp_path / "missing.json")) is None
+            tables._load_area(str(bad))
+    tables._load_area.cache_clear()
+    assert tables._load_area(str(tmp_path / "missing.json")) is None
 
 
 def test_eval_says_when_its_p_2m_is_not_calibrated(tmp_path):

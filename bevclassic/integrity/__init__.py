@@ -57,23 +57,19 @@ from dataclasses import replace
 
 from ..geometry import Pose2D
 
-# the modules' names, kept importable from bevclassic.integrity (the localizer, eval, the tests use them so)
-from .features import (COARSE_RIVALS, FEATURES, HYPOTHESIS_GAP, LOCAL_RADIUS_M, LOCAL_RES_M, MISSING,  # noqa: F401
-                       Evidence, LocalSurface, _differs, _final_states, _query_features, best_pose, evidence,
-                       local_surface)
-from .model import (MONOTONE, SLIDE_CAP_M, P2MModel, fit_model, isotonic_fit, logistic_fit, slide_cap,  # noqa: F401
-                    slide_caps)
-from .tables import (CALIBRATION_DIR, WINDOW_KM2, AreaCorrection, HypothesisCorrection, _load,  # noqa: F401
-                     _load_area, _load_hypotheses, estimates_p_2m, family_of, load_area_correction,
-                     load_hypothesis_correction, load_model, search_scale, table_paths, table_segmenters,
-                     uncalibrated_reason)
+# the package's surface; a module's private helper is imported from its module
+from .features import FEATURES, HYPOTHESIS_GAP, MISSING, Evidence, _differs, best_pose, evidence, local_surface
+from .model import SLIDE_CAP_M, P2MModel, fit_model, isotonic_fit, logistic_fit, slide_cap, slide_caps
+from .tables import (CALIBRATION_DIR, WINDOW_KM2, AreaCorrection, HypothesisCorrection, estimates_p_2m, family_of,
+                     load_area_correction, load_hypothesis_correction, load_model, search_scale, table_paths,
+                     table_segmenters, uncalibrated_reason)
 
 __all__ = ["FEATURES", "MISSING", "Evidence", "P2MModel", "evidence", "local_surface", "assess",
            "uncalibrated_reason", "estimates_p_2m", "table_paths", "family_of", "table_segmenters", "load_model",
            "fit_model",
            "logistic_fit", "isotonic_fit", "best_pose", "slide_cap", "slide_caps", "CALIBRATION_DIR",
            "AreaCorrection", "load_area_correction", "HypothesisCorrection", "load_hypothesis_correction",
-           "search_scale", "WINDOW_KM2"]
+           "search_scale", "WINDOW_KM2", "HYPOTHESIS_GAP", "SLIDE_CAP_M", "Evidence"]
 
 MAX_HYPOTHESES = 4
 #: a runner-up this close to the answer's score is a tie: the evidence cannot tell them apart
