@@ -41,3 +41,27 @@ def test_a_look_alike_the_latest_frame_did_not_score_reads_the_neutral_gap(monke
                              ("L", 100.0, 0.0): (float("nan"), a)}, "L")
     out, rivals = IF._rival_features(NS(latest="latest"), None, answer, "Q", 0.8)
     assert "latest_gap" not in out and rivals[0][3] is None
+
+
+def test_a_history_behind_a_dead_end_drives_back_in_the_other_lane():
+    """mut26: the frames before the U-turn kept the physical line, so they drove west in the eastbound lane."""
+    import math
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_mut26_synth import _road, _town
+
+    from bevclassic.synth.poses import trajectory_back
+
+    town = _town([_road([(x, 50.0) for x in range(0, 101)], 0, 1), _road([(x, 50.0) for x in range(100, 201)], 1, 2)],
+                 [(0, 50), (100, 50), (200, 50)])
+    # eastbound in its right-hand lane (south of the centre line), 20 m past the dead end at x = 0
+    hist = trajectory_back(town, Pose2D(20.0, 48.25, 0.0), 8, 5.0, np.random.default_rng(0), heading_noise_deg=0)
+    east = [h for h in hist if math.cos(h.yaw) > 0.5]
+    west = [h for h in hist if math.cos(h.yaw) < -0.5]
+    assert len(east) >= 3 and len(west) >= 3  # it came west down the road, turned round, drove east
+    assert all(h.y == pytest.approx(48.25, abs=0.05) for h in east)
+    assert all(h.y == pytest.approx(51.75, abs=0.05) for h in west)  # right of westward travel is north

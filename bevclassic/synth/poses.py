@@ -177,8 +177,9 @@ def trajectory_back(town: Town, pose: Pose2D, n: int, step_m: float = 5.0,
         if total >= need:
             break
         options = [i for i in town.node_roads(node) if i != rid]
-        if not options:  # dead end: the vehicle had come down this road the other way
-            sign, lateral = -sign, -lateral
+        if not options:  # dead end: the vehicle had come down this road the other way, in its own lane
+            # ``lateral`` is to the left of the travel direction, so keeping it keeps right-hand traffic
+            sign = -sign
             s = 0.0 if sign < 0 else road.length
             continue
         end_t = road.point_at(0.0 if sign > 0 else road.length)[1]
