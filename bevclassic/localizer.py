@@ -645,6 +645,9 @@ def align_candidates(aligner, query: BEVRaster, window: MapRaster, grid: SearchG
     good = [i for i, a in enumerate(aligned) if a.alignment.ok]
     if not good:
         return aligned, None
+    # an undefined (NaN) confidence is picked only when no other ok one is left (and is then declined):
+    # under select "ncc" its score is the placement's NCC, which would let it win
+    good = [i for i in good if not math.isnan(float(aligned[i].alignment.confidence))] or good
     best = max(good, key=lambda i: aligned[i].score)
     first = good[0]
     if aligned[best].score - aligned[first].score <= config.select_min_gain:

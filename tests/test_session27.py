@@ -1,6 +1,7 @@
 """Session 27, lead: each far look-alike hypothesis reads its own latest-frame gap (review26 #5)."""
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace as NS
 
 import pytest
@@ -65,3 +66,33 @@ def test_a_history_behind_a_dead_end_drives_back_in_the_other_lane():
     assert len(east) >= 3 and len(west) >= 3  # it came west down the road, turned round, drove east
     assert all(h.y == pytest.approx(48.25, abs=0.05) for h in east)
     assert all(h.y == pytest.approx(51.75, abs=0.05) for h in west)  # right of westward travel is north
+
+
+# --- review27 --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("select", ["confidence", "ncc"])
+def test_an_undefined_confidence_is_not_chosen_while_a_defined_one_is_ok(select):
+    """review27 F8: under select 'ncc' the NaN-confidence alignment ranked first won, and the query was declined."""
+    from conftest import junction_window
+
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.raster import render_query
+    from bevclassic.stages import Alignment, SensorInput
+
+    pose, window, grid = junction_window()
+    inputs = SensorInput({}, {}, query=render_query(window, pose))
+
+    class FirstUndefined:
+        def __init__(self):
+            self.n = 0
+
+        def align(self, query, window, grid, candidate):
+            self.n += 1
+            return Alignment(pose, True, "", float("nan") if self.n == 1 else 0.9)
+
+    cfg = resolve("fast", {"calibration": "none", "select": select, "top_k": 3, "top_k_margin": 1.0})[1]
+    loc = Localizer(cfg)
+    loc.aligner = FirstUndefined()
+    r = loc.localize(inputs, window, grid)
+    assert len(r.aligned) == 3 and math.isnan(r.aligned[0].alignment.confidence)
+    assert r.ok and r.chosen == 1 and r.pose.distance(pose) < 1e-6
