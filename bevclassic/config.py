@@ -110,32 +110,46 @@ def check_options(obj, where: str = "config") -> None:
     hints = typing.get_type_hints(type(obj))
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        _check_plain_type(value, hints[f.name], f"{where}.{f.name}")
+        plain = _plain_type(value, hints[f.name], f"{where}.{f.name}")
+        if plain is not value:  # a numpy number held as the Python one, as from_mapping's coercion holds it
+            object.__setattr__(obj, f.name, plain)
+            value = plain
         if typing.get_origin(hints[f.name]) is typing.Literal and value not in typing.get_args(hints[f.name]):
             choices = ", ".join(repr(a) for a in typing.get_args(hints[f.name]))
             raise ConfigError(f"{where}.{f.name}: {value!r} is not one of {choices}")
         _check_range(value, f, hints[f.name], f"{where}.{f.name}")
 
 
-def _check_plain_type(value: Any, tp: Any, where: str) -> None:
-    """A field declared ``int``, ``float``, ``bool``, ``str`` or a config dataclass holds one (for a config built
-    directly: :func:`from_mapping` coerces a mapping's values). ``frames=2.5`` failed at the first sample's slice,
-    ``frames=True`` wrote a config.json that does not read back."""
+def _is_bool(value: Any) -> bool:
+    return isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's bool, without importing numpy
+
+
+def _plain_type(value: Any, tp: Any, where: str) -> Any:
+    """``value`` of a field declared ``int``, ``float``, ``bool``, ``str`` or a config dataclass, checked to be one
+    (for a config built directly: :func:`from_mapping` coerces a mapping's values). ``frames=2.5`` failed at the
+    first sample's slice, ``frames=True`` wrote a config.json that does not read back. A numpy number comes back
+    as the Python one (the same rule as the coercion's), so the config writes JSON."""
     if tp is bool:
-        ok = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's bool, without importing numpy
+        ok = _is_bool(value)
+        plain = bool
     elif tp is int:
-        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        ok = isinstance(value, numbers.Integral) and not _is_bool(value)
+        plain = int
     elif tp is float:
-        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+        ok = isinstance(value, numbers.Real) and not _is_bool(value)
+        plain = float
     elif tp is str:
-        ok = isinstance(value, str)
+        ok, plain = isinstance(value, str), None
     elif dataclasses.is_dataclass(tp) and isinstance(tp, type):
-        ok = isinstance(value, tp)
+        ok, plain = isinstance(value, tp), None
     else:
-        return
+        return value
     if not ok:
         want = tp.__name__ if tp in (bool, int, float, str) else f"a {tp.__name__}"
         raise ConfigError(f"{where}: expected {want}, got {type(value).__name__} {value!r:.60}")
+    if plain is None or type(value) in (bool, int, float):  # a Python int stays an int in a float field
+        return value
+    return plain(value)
 
 
 def _numbers(value: Any, where: str) -> Iterator[tuple[str, Any]]:
@@ -210,16 +224,16 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where}: {value!r} is not one of {list(args)}")
         return value
     if tp is bool:
-        if isinstance(value, bool):
-            return value
+        if _is_bool(value):
+            return bool(value)
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
         raise ConfigError(f"{where}: expected true/false, got {value!r}")
     if tp is int:
-        if isinstance(value, bool):
+        if _is_bool(value):
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        if isinstance(value, int):
-            return value
+        if isinstance(value, numbers.Integral):  # numpy's integers too
+            return int(value)
         if isinstance(value, float) and value.is_integer():
             return int(value)
         if isinstance(value, str):
@@ -229,9 +243,9 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
                 pass
         raise ConfigError(f"{where}: expected an integer, got {value!r}")
     if tp is float:
-        if isinstance(value, bool):
+        if _is_bool(value):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        if isinstance(value, (int, float)):
+        if isinstance(value, numbers.Real):  # numpy's numbers too
             return float(value)
         if isinstance(value, str):
             try:

@@ -96,3 +96,28 @@ def test_an_undefined_confidence_is_not_chosen_while_a_defined_one_is_ok(select)
     r = loc.localize(inputs, window, grid)
     assert len(r.aligned) == 3 and math.isnan(r.aligned[0].alignment.confidence)
     assert r.ok and r.chosen == 1 and r.pose.distance(pose) < 1e-6
+
+
+def test_numpy_numbers_are_held_as_python_ones_whichever_way_a_config_is_built(tmp_path):
+    """review27 F6: a config built directly took np.int64 and wrote no JSON; from_mapping refused what it took."""
+    import json
+
+    import numpy as np
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.localizer import LocalizerConfig
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    direct = LocalizerConfig(frames=np.int64(2), min_confidence=np.float32(0.25))
+    mapped = LocalizerConfig.from_mapping({"frames": np.int64(2), "min_confidence": np.float32(0.25)})
+    for cfg in (direct, mapped):
+        assert type(cfg.frames) is int and cfg.frames == 2
+        assert type(cfg.min_confidence) is float and cfg.min_confidence == 0.25
+        json.dumps(cfg.resolved())
+    assert direct.resolved() == mapped.resolved()
+    assert type(PyramidRetriever.Config(coarse_rotations=np.int64(36)).coarse_rotations) is int
+    for bad in ({"frames": np.bool_(True)}, {"frames": True}, {"min_confidence": np.bool_(False)}):
+        with pytest.raises(ConfigError):
+            LocalizerConfig(**bad)
+        with pytest.raises(ConfigError):
+            LocalizerConfig.from_mapping(bad)
