@@ -121,3 +121,21 @@ def test_numpy_numbers_are_held_as_python_ones_whichever_way_a_config_is_built(t
             LocalizerConfig(**bad)
         with pytest.raises(ConfigError):
             LocalizerConfig.from_mapping(bad)
+
+
+@pytest.mark.parametrize("cls_name, good", [("HypothesisCorrection", {"intercept": -1.0, "slope": 0.5}),
+                                            ("AreaCorrection", {"slope": -0.2, "shift": -1.0})])
+def test_a_correction_file_s_wrong_field_is_a_config_error_naming_file_and_key(cls_name, good):
+    """review27 F5: a non-mapping meta escaped as a bare TypeError; true and "1.5" were taken as numbers."""
+    from bevclassic.errors import ConfigError
+    from bevclassic.integrity import tables
+
+    cls = getattr(tables, cls_name)
+    assert cls.from_dict({**good, "meta": {"n": 1}}, where="c.json").meta == {"n": 1}
+    first = next(iter(good))
+    for bad, key in (({**good, "meta": 5}, "meta"), ({**good, "meta": "x"}, "meta"), ({**good, "meta": [1]}, "meta"),
+                     ({**good, first: True}, first), ({**good, first: "1.5"}, first)):
+        with pytest.raises(ConfigError, match=rf"c\.json: key '{key}'"):
+            cls.from_dict(bad, where="c.json")
+    with pytest.raises(ConfigError, match=r"c\.json: .*JSON object"):
+        cls.from_dict([1, 2], where="c.json")

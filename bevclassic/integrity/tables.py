@@ -121,6 +121,26 @@ def search_scale(window) -> float:
     return math.log10(max((x1 - x0) * (y1 - y0) / 1e6 / (2.0 * WINDOW_KM2), 1.0))
 
 
+def _correction_fields(d, keys: tuple[str, ...], where: str, what: str) -> tuple:
+    """The finite numbers ``keys`` of a correction file and its ``meta`` mapping, or a ConfigError naming the file
+    and the key (a bool or a string is not a number)."""
+    from .._checks import is_finite_number
+
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{where}: a {what} is a JSON object, got {type(d).__name__}")
+    values = []
+    for k in keys:
+        if k not in d:
+            raise ConfigError(f"{where}: the {what} needs key {k!r}")
+        if not is_finite_number(d[k]):
+            raise ConfigError(f"{where}: key {k!r}: the {what} needs a finite number, got {d[k]!r:.40}")
+        values.append(float(d[k]))
+    meta = d.get("meta", {})
+    if not isinstance(meta, Mapping):
+        raise ConfigError(f"{where}: key 'meta' must be a JSON object, got {type(meta).__name__}")
+    return (*values, dict(meta))
+
+
 @dataclass(frozen=True)
 class AreaCorrection:
     """``p -> min(p, sigmoid(logit(p) (1 + slope L) + shift L))`` with ``L`` the
@@ -142,13 +162,8 @@ class AreaCorrection:
 
     @classmethod
     def from_dict(cls, d: Mapping, *, where: str = "table") -> "AreaCorrection":
-        try:
-            slope, shift = float(d["slope"]), float(d["shift"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ConfigError(f"{where}: area correction needs numbers 'slope' and 'shift' ({e})") from None
-        if not (math.isfinite(slope) and math.isfinite(shift)):
-            raise ConfigError(f"{where}: area correction 'slope' / 'shift' must be finite")
-        return cls(slope, shift, dict(d.get("meta", {})))
+        slope, shift, meta = _correction_fields(d, ("slope", "shift"), where, "area correction")
+        return cls(slope, shift, meta)
 
 
 @functools.lru_cache(maxsize=8)
@@ -189,15 +204,11 @@ class HypothesisCorrection:
 
     @classmethod
     def from_dict(cls, d: Mapping, *, where: str = "table") -> "HypothesisCorrection":
-        try:
-            intercept, slope = float(d["intercept"]), float(d["slope"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ConfigError(f"{where}: hypotheses' recalibration needs numbers 'intercept' and 'slope' ({e})"
-                              ) from None
-        if not (math.isfinite(intercept) and math.isfinite(slope) and slope > 0.0):
-            raise ConfigError(f"{where}: hypotheses' recalibration needs a finite 'intercept' and a finite "
-                              f"positive 'slope' (monotone), got {intercept!r}, {slope!r}")
-        return cls(intercept, slope, dict(d.get("meta", {})))
+        intercept, slope, meta = _correction_fields(d, ("intercept", "slope"), where, "hypotheses' recalibration")
+        if slope <= 0.0:
+            raise ConfigError(f"{where}: key 'slope': the hypotheses' recalibration must be monotone (a positive "
+                              f"slope), got {slope!r}")
+        return cls(intercept, slope, meta)
 
 
 @functools.lru_cache(maxsize=8)
