@@ -348,7 +348,10 @@ def main(argv=None) -> int:
               f"{rep['cv_logistic']['ece']:.3f} / +isotonic {rep['cv_isotonic']['ece']:.3f} -> "
               f"{'isotonic' if rep['isotonic'] else 'logistic'}; slide cap {rep['slide_cap_m']:g} m; wrote {out} "
               f"({time.time() - t0:.0f} s)\n"
-              f"  coefficients: {coefs}", flush=True)
+              f"  coefficients: {coefs}\n"
+              f"  the hypotheses' recalibration ({fam}_hypotheses.json) was fitted on the old table: refit it with "
+              f"eval/fit_p2m_hypotheses.py --family {fam} (tests/test_session27.py checks that the two match)",
+              flush=True)
     return 0
 
 

@@ -74,9 +74,14 @@ def _collect(job) -> dict:
     from bevclassic import integrity
 
     cache = work / "hypotheses" / f"{family}_{spec[0]}.json"
-    # the hypotheses' p_2m are the table's: a refitted table (a JSON file, outside the code's hash) scores anew
+    # the hypotheses' p_2m are the table's: a refitted table (a JSON file, outside the code's hash) scores anew;
+    # so does another spec of the set (samples, frames, level, seed) or another version of this script or of
+    # fit_p2m's dataset builder, none of them in the package's hash
     table = (integrity.CALIBRATION_DIR / f"{family}.json").read_bytes()
-    code = _code_hash() + ":" + hashlib.sha1(table).hexdigest()[:12]
+    here = Path(__file__).resolve().parent
+    scripts = b"".join((here / name).read_bytes() for name in ("fit_p2m_hypotheses.py", "fit_p2m.py"))
+    code = ":".join((_code_hash(), hashlib.sha1(table).hexdigest()[:12],
+                     hashlib.sha1(scripts + json.dumps(list(spec)).encode()).hexdigest()[:12]))
     if cache.is_file():
         old = json.loads(cache.read_text())
         if old.get("code") == code:
@@ -176,11 +181,18 @@ def main(argv=None) -> int:
               f"{sum(t['samples'] for t in tables)} queries; out of fold: table {fit['cv_table']}, recalibrated "
               f"{fit['cv_recalibrated']}; a {fit['intercept']:.4f} b {fit['slope']:.4f}", flush=True)
         if not fit["keep"]:
-            print(f"{fam}: the recalibration does not beat the table out of fold; {path} not written", flush=True)
+            # a recalibration left from an earlier fit is of another table or code: the table's p_2m as it is
+            gone = path.is_file()
+            path.unlink(missing_ok=True)
+            print(f"{fam}: the recalibration does not beat the table out of fold; "
+                  f"{f'{path} removed' if gone else 'none written'}", flush=True)
             continue
+        import hashlib
+
+        table_sha1 = hashlib.sha1((integrity.CALIBRATION_DIR / f"{fam}.json").read_bytes()).hexdigest()
         meta = {"family": fam, "preset": PRESET[fam],
                 "command": _common.command_line(__file__, ["--family", *args.family], python=".venv/bin/python"),
-                "commit": _git_commit(), "table": f"{fam}.json",
+                "commit": _git_commit(), "table": f"{fam}.json", "table_sha1": table_sha1,
                 "sets": [dict(zip(("name", "kind", "level", "seed", "samples", "frames"), s)) for s in specs],
                 "label": f"hypothesis within {HIT_M:g} m of the truth", **cv,
                 "fitted": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}

@@ -139,3 +139,37 @@ def test_a_correction_file_s_wrong_field_is_a_config_error_naming_file_and_key(c
             cls.from_dict(bad, where="c.json")
     with pytest.raises(ConfigError, match=r"c\.json: .*JSON object"):
         cls.from_dict([1, 2], where="c.json")
+
+
+@pytest.mark.parametrize("family", ["fast", "lidar"])
+def test_the_committed_hypotheses_recalibration_was_fitted_on_the_committed_table(family):
+    """review27 F4: eval/fit_p2m.py rewrites <family>.json and nothing tied the recalibration beside it to it."""
+    import hashlib
+    import json
+
+    from bevclassic.integrity import CALIBRATION_DIR
+
+    meta = json.loads((CALIBRATION_DIR / f"{family}_hypotheses.json").read_text("utf-8"))["meta"]
+    assert meta["table"] == f"{family}.json"
+    assert meta["table_sha1"] == hashlib.sha1((CALIBRATION_DIR / f"{family}.json").read_bytes()).hexdigest()
+
+
+def test_a_recalibration_fitted_on_another_table_is_refused_naming_both_files(tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.integrity import CALIBRATION_DIR, load_hypothesis_correction, tables
+    from bevclassic.localizer import LocalizerConfig
+    from bevclassic.presets import resolve
+
+    for name in ("fast.json", "fast_area.json", "fast_hypotheses.json"):
+        shutil.copy(CALIBRATION_DIR / name, tmp_path / name)
+    monkeypatch.setattr(tables, "CALIBRATION_DIR", tmp_path)
+    cfg = LocalizerConfig.from_mapping(resolve("fast")[1])
+    assert load_hypothesis_correction(cfg) is not None
+    table = json.loads((tmp_path / "fast.json").read_text("utf-8"))
+    table["intercept"] = float(table.get("intercept", 0.0)) + 0.5  # a refitted table
+    (tmp_path / "fast.json").write_text(json.dumps(table, indent=1) + "\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"fast_hypotheses\.json: .*another version of .*fast\.json"):
+        load_hypothesis_correction(cfg)

@@ -219,8 +219,21 @@ def _load_hypotheses(path: str, stamp: tuple[int, int] | None = None) -> Hypothe
     return HypothesisCorrection.from_dict(load_config_json(p), where=str(p))
 
 
+@functools.lru_cache(maxsize=8)
+def _sha1(path: str, stamp: tuple[int, int] | None = None) -> str:
+    import hashlib
+
+    return hashlib.sha1(Path(path).read_bytes()).hexdigest()
+
+
 def load_hypothesis_correction(config, segmenter: str | None = None) -> HypothesisCorrection | None:
     """The family's recalibration of the hypotheses' p_2m, beside its table (None for ``calibration=none`` or
-    a table given by path, which is used as it is)."""
-    path = table_paths(config, segmenter)[2]
-    return None if path is None else _load_hypotheses(str(path), _stamp(path))
+    a table given by path, which is used as it is). It maps that table's p_2m, so one fitted on another version
+    of the table (its ``meta.table_sha1``) is refused."""
+    table, _, path = table_paths(config, segmenter)
+    corr = None if path is None else _load_hypotheses(str(path), _stamp(path))
+    fitted_on = corr.meta.get("table_sha1") if corr is not None else None
+    if fitted_on is not None and table.is_file() and fitted_on != _sha1(str(table), _stamp(table)):
+        raise ConfigError(f"{path}: the hypotheses' recalibration was fitted on another version of {table} "
+                          f"(meta.table_sha1); refit it with eval/fit_p2m_hypotheses.py --family {table.stem}")
+    return corr
