@@ -153,10 +153,18 @@ class LocalizerConfig:
 def _stage_options(kind: str, name: str, options: Mapping) -> dict:
     """A stage's options with its Config's defaults filled; as given where its Config cannot say itself (a
     plugin whose Config does not survive to_mapping / from_mapping)."""
-    cls = registry.get(kind, name).cls.Config
+    stage = registry.get(kind, name).cls
+    cls = stage.Config
     # (auto's options for the sensor segmenters it may hand a sample to stay as given: auto builds at once
-    # each one whose options are given, and a query-raster run must not build, nor be refused by, a camera's)
+    # each one whose options are given, and a query-raster run must not build, nor be refused by, a camera's;
+    # their keys and values are checked here all the same, by each one's Config, which builds nothing)
     full = to_mapping(from_mapping(cls, options, where=f"{kind}[{name}]"))
+    from .segmentation.auto import SENSOR_SEGMENTERS, AutoSegmenter
+
+    if stage is AutoSegmenter:
+        for sub in SENSOR_SEGMENTERS:
+            if full.get(sub):
+                from_mapping(registry.get("segmenter", sub).cls.Config, full[sub], where=f"{kind}[{name}].{sub}")
     try:
         same = to_mapping(from_mapping(cls, full, where=f"{kind}[{name}]")) == full
     except (ConfigError, TypeError, ValueError):

@@ -185,6 +185,14 @@ def _without_replaced(base: Mapping, overrides: Mapping) -> dict:
             continue
         plain = {k for k in given["options"] if k != "place_noise" and k in hints
                  and (hints[k] is dict or typing.get_origin(hints[k]) in (dict, Mapping))}
+        if "channels" in plain and "place_noise" not in given["options"] and "place_noise" in stage["options"]:
+            # a record writes the noise table its channels derive: derived again from the new channels, unless
+            # the base's was the user's own
+            from .localizer import _stage_options
+
+            rest = {k: v for k, v in stage["options"].items() if k != "place_noise"}
+            if _stage_options(kind, stage["name"], rest).get("place_noise") == stage["options"]["place_noise"]:
+                plain.add("place_noise")
         if plain:
             out[kind] = dict(stage, options={k: v for k, v in stage["options"].items() if k not in plain})
     return out

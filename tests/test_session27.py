@@ -173,3 +173,46 @@ def test_a_recalibration_fitted_on_another_table_is_refused_naming_both_files(tm
     (tmp_path / "fast.json").write_text(json.dumps(table, indent=1) + "\n", encoding="utf-8")
     with pytest.raises(ConfigError, match=r"fast_hypotheses\.json: .*another version of .*fast\.json"):
         load_hypothesis_correction(cfg)
+
+
+def test_a_preset_file_s_bad_option_for_one_of_auto_s_sensor_segmenters_is_refused_naming_the_file(tmp_path):
+    """review27 F9: it passed resolve and presets --show; eval then failed naming neither the file nor auto."""
+    import json
+
+    from bevclassic.errors import ConfigError
+    from bevclassic.presets import resolve
+
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps({"segmenter": {"name": "auto", "options": {"lidar": {"bogus": 1}}}}), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"p\.json: segmenter\[auto\]\.lidar: unknown key 'bogus'"):
+        resolve(f)
+    with pytest.raises(ConfigError, match=r"segmenter\[auto\]\.camera"):
+        resolve("fast", {"segmenter.options.camera.bogus": 1})
+    # good options stay as given (auto builds only the segmenters a sample needs)
+    _, cfg = resolve("fast", {"segmenter.options.lidar.max_history": 2})
+    assert cfg["segmenter"]["options"]["lidar"] == {"max_history": 2}
+
+
+def test_a_run_record_with_narrowed_channels_is_rerun_with_other_channels_as_its_preset_would_be(tmp_path):
+    """review27 F1: the record's written-out place_noise (derived from its channels) was taken as the user's."""
+    import json
+
+    from bevclassic.presets import resolve
+
+    _, mid = resolve("fast", {"retriever.options.channels": {"drivable_area": 1.0, "walkway": 0.5}})
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"preset": "fast", "localizer": mid, "dataset": "x"}), "utf-8")
+    for channels in ({"walkway": 0.5}, {"walkway": 0.5, "divider": 1.0}, {"divider": 1.0, "stop_line": 1.0}):
+        _, direct = resolve("fast", {"retriever.options.channels": channels})
+        _, again = resolve(run, {"retriever.options.channels": channels})
+        assert again["retriever"] == direct["retriever"]
+    # a noise table the user wrote stays theirs
+    own = {**mid["retriever"]["options"]["place_noise"]}
+    key = next(iter(own))
+    own[key] = [[2.0 * v for v in row] for row in own[key]]
+    _, mine = resolve("fast", {"retriever.options.channels": {"drivable_area": 1.0, "walkway": 0.5},
+                               "retriever.options.place_noise": own})
+    (run / "config.json").write_text(json.dumps({"preset": "fast", "localizer": mine, "dataset": "x"}), "utf-8")
+    _, kept = resolve(run, {"retriever.options.channels": {"drivable_area": 1.0, "walkway": 0.7}})
+    assert kept["retriever"]["options"]["place_noise"] == mine["retriever"]["options"]["place_noise"]
