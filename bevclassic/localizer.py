@@ -233,7 +233,8 @@ class LocalizationResult:
     accepted : bool or None
         The decision to use the pose, ``bevclassic localize``'s ACCEPT / REJECT: a pose exists and its
         ``p_2m`` reaches the configuration's ``accept_p_2m``. None (UNRATED) when the configuration
-        estimates no p_2m (``calibration`` ``none``) or one no table was fitted for (a feature aligner:
+        estimates no p_2m (``calibration`` ``none``) or one no table was fitted for (a feature aligner, a
+        retriever other than ``pyramid`` or ``correlation``, a BEV made from cameras alone:
         :func:`bevclassic.integrity.uncalibrated_reason`), where no threshold on it means anything.
     """
 
