@@ -61,6 +61,8 @@ def register(kind: str, name: str, *, source: str | None = None) -> Callable[[ty
         if cfg is None or not dataclasses.is_dataclass(cfg):
             raise TypeError(f"{cls.__name__} must define a dataclass 'Config' to be registered")
         src = source or ("builtin" if cls.__module__.startswith("bevclassic.") else cls.__module__)
+        if src != "builtin":  # a user's class meets the built-ins' names however early it is registered
+            _ensure_builtins(kind)
         taken = _registry[kind].get(name)
         if taken is not None and _qualified(taken.cls) != _qualified(cls):  # the same class again: a reload
             # a plugin named "pyramid" replaced the built-in silently (every preset then ran it under the
@@ -82,8 +84,8 @@ def _ensure_builtins(kind: str) -> None:
     for mod in _BUILTIN_MODULES[kind]:
         if mod in _loaded_builtins:
             continue
-        _loaded_builtins.add(mod)
-        importlib.import_module(mod)
+        importlib.import_module(mod)  # (a module being imported comes back from sys.modules as it is)
+        _loaded_builtins.add(mod)  # after: a module whose import failed is imported again next time
 
 
 def load_plugins(force: bool = False) -> dict[str, str]:

@@ -216,3 +216,32 @@ def test_a_run_record_with_narrowed_channels_is_rerun_with_other_channels_as_its
     (run / "config.json").write_text(json.dumps({"preset": "fast", "localizer": mine, "dataset": "x"}), "utf-8")
     _, kept = resolve(run, {"retriever.options.channels": {"drivable_area": 1.0, "walkway": 0.7}})
     assert kept["retriever"]["options"]["place_noise"] == mine["retriever"]["options"]["place_noise"]
+
+
+def test_a_user_class_under_a_built_in_name_is_refused_at_its_register_however_early():
+    """review27 F7: registered before the registry was first read, it replaced the built-in from the second look-up,
+    and the first look-up's error told the user to rename the built-in."""
+    import subprocess
+    import sys
+
+    code = '''
+from bevclassic import registry
+try:
+    @registry.register("retriever", "pyramid")
+    class Mine:
+        from dataclasses import dataclass as _d
+        @_d(frozen=True)
+        class Config:
+            pass
+        def __init__(self, config):
+            pass
+    print("registered")
+except ValueError as e:
+    print("refused:", e)
+for _ in range(2):
+    print(registry.get("retriever", "pyramid").cls.__qualname__)
+'''
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out[0].startswith("refused: retriever 'pyramid' is taken by bevclassic.retrieval.pyramid.PyramidRetriever")
+    assert out[0].endswith("register __main__.Mine under another name")
+    assert out[1:] == ["PyramidRetriever", "PyramidRetriever"]
