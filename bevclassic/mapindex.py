@@ -61,7 +61,13 @@ def retriever_identity(retriever) -> dict:
         conf = retriever.index_config()
     else:
         conf = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else repr(cfg)
-    return {"class": f"{type(retriever).__module__}.{type(retriever).__qualname__}", "config": conf}
+    out = {"class": f"{type(retriever).__module__}.{type(retriever).__qualname__}", "config": conf}
+    # the key's JSON sorts mapping keys, but an index keeps the order of its channels (its layers' order):
+    # the same channels in another order are another index, not one refused at the first sample
+    orders = {k: [str(x) for x in v] for k, v in conf.items() if isinstance(v, dict)} if isinstance(conf, dict) else {}
+    if orders:
+        out["orders"] = orders
+    return out
 
 
 #: (raster, sidecar) path -> (their stat signatures, the hash state after their bytes), so that a

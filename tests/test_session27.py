@@ -245,3 +245,33 @@ for _ in range(2):
     assert out[0].startswith("refused: retriever 'pyramid' is taken by bevclassic.retrieval.pyramid.PyramidRetriever")
     assert out[0].endswith("register __main__.Mine under another name")
     assert out[1:] == ["PyramidRetriever", "PyramidRetriever"]
+
+
+def test_the_same_channels_in_another_order_are_another_index_not_one_refused(tmp_path):
+    """review27 F2: the cache key sorted the channels, the index keeps their order: B was served A's index and
+    every sample ended in 'index was built for channels ...'."""
+    import json
+
+    import bevclassic as bc
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=7, samples=3, level="noisy")
+    _, a = resolve("fast", {"calibration": "none"})
+    b = json.loads(json.dumps(a))
+    b["retriever"]["options"]["channels"] = dict(reversed(list(a["retriever"]["options"]["channels"].items())))
+    first = bc.evaluate(d, tmp_path / "a", config=a)
+    second = bc.evaluate(d, tmp_path / "b", config=b)
+
+    def poses(run):
+        lines = (run / "predictions.jsonl").read_text("utf-8").splitlines()
+        return {r["id"]: (r["ok"], r["pose"]) for r in map(json.loads, lines)}
+
+    got_a, got_b = poses(tmp_path / "a"), poses(tmp_path / "b")
+    assert all(ok for ok, _ in got_b.values()), got_b
+    assert got_a.keys() == got_b.keys()
+    for k in got_a:
+        pa, pb = got_a[k][1], got_b[k][1]
+        assert abs(pa["x"] - pb["x"]) < 1e-3 and abs(pa["y"] - pb["y"]) < 1e-3
+    assert first.metrics and second.metrics
