@@ -184,7 +184,9 @@ def localize(query: BEVRaster | np.ndarray, map_raster: MapRaster | np.ndarray, 
         ``.p_2m``, ``.hypotheses``, ``.reason`` when not ok. ``ok`` is not a decision to use the
         pose; ``.accepted`` is (``bevclassic localize``'s ACCEPT / REJECT): a pose with ``p_2m >=
         accept_p_2m`` (0.9 by default), None (UNRATED) where p_2m is not calibrated (a
-        feature-matching aligner) or not estimated (``calibration`` ``none``: p_2m None, no hypotheses).
+        feature-matching aligner, a retriever other than ``pyramid`` or ``correlation``, a BEV made from
+        cameras alone: :func:`bevclassic.integrity.uncalibrated_reason`) or not estimated (``calibration``
+        ``none``: p_2m None, no hypotheses).
     """
     from .grid import grid_for
     from .localizer import Localizer

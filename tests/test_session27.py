@@ -275,3 +275,25 @@ def test_the_same_channels_in_another_order_are_another_index_not_one_refused(tm
         pa, pb = got_a[k][1], got_b[k][1]
         assert abs(pa["x"] - pb["x"]) < 1e-3 and abs(pa["y"] - pb["y"]) < 1e-3
     assert first.metrics and second.metrics
+
+
+def test_localize_says_why_a_cameras_only_sample_is_unrated(tmp_path):
+    """review27 F10: the line said UNRATED under auto, and the note that says why was missing."""
+    import json
+    import subprocess
+    import sys
+
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=8, samples=1, level="noisy", sensors=("camera",), town_size_m=500.0,
+                  window_m=500.0)
+    path = tmp_path / "d" / "samples.jsonl"
+    lines = [json.loads(x) for x in path.read_text("utf-8").splitlines()]
+    for x in lines:  # a cameras-only sample
+        x.pop("query", None), x.pop("query_valid", None), x.pop("history", None)
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines), encoding="utf-8")
+    run = subprocess.run([sys.executable, "-m", "bevclassic", "localize", str(tmp_path / "d"), "--id", lines[0]["id"],
+                          "--out", str(tmp_path / "b"), "-q"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "UNRATED" in run.stdout
+    assert "note:" in run.stderr and "camera BEVs" in run.stderr

@@ -51,11 +51,14 @@ def run(args) -> int:
     b = write_bundle(ds, args.sample_id, loc, args.out, config_record={"preset": label, "localizer": config})
     verdict = "ok" if b["ok"] else f"not localized: {b['reason']}"
     from ..integrity import uncalibrated_reason
+    from ..segmentation.auto import made_by
 
     # the bundle decides (debug.write_bundle): p_2m null under calibration none, where "REJECT p_2m 0.000"
     # would read as a confident rejection; accept null also for an aligner the tables were not fitted on
-    # (orb, sift), whose p_2m no threshold can be read on
-    why = uncalibrated_reason(loc.config)
+    # (orb, sift), whose p_2m no threshold can be read on, and for a BEV of this sample's own kind no table
+    # was fitted on (auto on a cameras-only sample), as the localizer decided it
+    why = uncalibrated_reason(loc.config, made_by(loc.config.segmenter.name, sample.query is not None,
+                                                  sample.sensors))
     unrated = b["p_2m"] is None
     decided = b["accept"] is not None
     decision = ("ACCEPT" if b["accept"] else "REJECT") if decided else "UNRATED"
