@@ -134,6 +134,8 @@ def resolve(name_or_file: str | os.PathLike | Mapping | None = None,
                               f"{type(base).__name__}")
         label = path.stem
     else:
+        if os.fspath(name_or_file) not in PRESETS and Path(name_or_file).is_file():  # p.yaml: not "unknown preset"
+            raise ConfigError(f"{name_or_file}: a preset file is a JSON object of localizer options, named *.json")
         base = preset(os.fspath(name_or_file))
         label = os.fspath(name_or_file)
     from .evaluation import is_run_config

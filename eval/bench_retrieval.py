@@ -136,13 +136,21 @@ def to_markdown(rows, args, argv, wall_s: float) -> str:
 
 
 def _parse_seeds(text: str) -> list[int]:
+    """``100-105`` or ``0,1,2`` (or both, comma-separated); a usage error for a typo or an empty range."""
     out = []
     for part in text.split(","):
-        if "-" in part:
-            a, b = part.split("-")
-            out.extend(range(int(a), int(b) + 1))
-        elif part:
-            out.append(int(part))
+        try:
+            if "-" in part:
+                a, b = part.split("-")
+                if int(b) < int(a):
+                    raise SystemExit(f"--seeds {text}: {part} is an empty range (write the low seed first)")
+                out.extend(range(int(a), int(b) + 1))
+            elif part:
+                out.append(int(part))
+        except ValueError:
+            raise SystemExit(f"--seeds {text}: expected seeds such as 100-105 or 0,1,2, got {part!r}") from None
+    if not out:
+        raise SystemExit(f"--seeds {text!r}: no seeds")
     return out
 
 
@@ -160,6 +168,8 @@ def main(argv=None) -> int:
     ap.add_argument("--records", default=None, help="also write every sample's record (JSON lines)")
     args = ap.parse_args(argv)
     seeds = _parse_seeds(args.seeds)
+    if args.queries < 1:
+        raise SystemExit(f"--queries {args.queries}: at least 1 sample per level")
     methods = [m for m in args.methods.split(",") if m]
     levels = [lv for lv in args.levels.split(",") if lv]
     options = json.loads(args.options)

@@ -148,8 +148,14 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     from bevclassic.dataset import Dataset
+    from bevclassic.errors import BevError
 
-    jobs = [(d, s.id) for d in a.dataset for s in list(Dataset(d))[:a.limit]]
+    if a.limit < 1 or a.chunk < 1:
+        raise SystemExit(f"--limit {a.limit} / --chunk {a.chunk}: each must be at least 1")
+    try:
+        jobs = [(d, s.id) for d in a.dataset for s in list(Dataset(d))[:a.limit]]
+    except BevError as e:  # a dataset that is not there, or not one: what eval says, not a traceback
+        raise SystemExit(f"bench_speed: {e}") from None
     if a.profile:
         import cProfile
         import io

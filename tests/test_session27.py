@@ -297,3 +297,34 @@ def test_localize_says_why_a_cameras_only_sample_is_unrated(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "UNRATED" in run.stdout
     assert "note:" in run.stderr and "camera BEVs" in run.stderr
+
+
+@pytest.mark.parametrize("script, args, words", [
+    ("bench_retrieval.py", ["--seeds", "5-3", "--queries", "2", "--out", "-"], "empty range"),
+    ("bench_retrieval.py", ["--seeds", "abc", "--out", "-"], "expected seeds"),
+    ("bench_retrieval.py", ["--seeds", "1", "--queries", "0", "--out", "-"], "at least 1"),
+    ("bench_speed.py", ["--dataset", "/nonexistent/d"], "bench_speed: "),
+])
+def test_a_bench_s_usage_error_is_a_message_not_a_table_or_a_traceback(script, args, words, tmp_path):
+    """probe27 (found and left): an empty seed range wrote a table of the paper's rows; a typo was a traceback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, str(here / "eval" / script), *args], capture_output=True, text=True,
+                         cwd=tmp_path, env={**__import__("os").environ, "PYTHONPATH": str(here)})
+    assert run.returncode != 0 and words in run.stderr and "Traceback" not in run.stderr, run.stderr
+
+
+def test_a_preset_file_that_is_not_json_is_named_as_such(tmp_path):
+    """probe27 (found and left): presets --show p.yaml said "unknown preset 'p.yaml'" of a file that exists."""
+    from bevclassic.errors import ConfigError
+    from bevclassic.presets import resolve
+
+    f = tmp_path / "p.yaml"
+    f.write_text("frames: 2\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"p\.yaml: a preset file is a JSON object .*\*\.json"):
+        resolve(f)
+    with pytest.raises(ConfigError, match="unknown preset 'fsat'.*did you mean"):
+        resolve("fsat")
