@@ -128,7 +128,7 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
     from bevclassic.evaluation import evaluate
     import numpy as np
 
-    from bevclassic.metrics import ece, ece_if_calibrated, integrity, score_sample
+    from bevclassic.metrics import WITHIN_M, ece, ece_if_calibrated, integrity, score_sample
     from bevclassic.presets import resolve
 
     kind, level, seeds, samples, preset, frames = unpack(spec)
@@ -152,13 +152,13 @@ def run_set(name: str, spec, data: Path, work: Path) -> dict:
     noise = ece_if_calibrated(np.array([s.p_2m for s in with_p], float))
     noise_tail = float(np.mean(noise >= m["ece"])) if len(noise) and m["ece"] is not None else None
     errs = [s.pose_error_m for s in scores]
-    within = sum(1 for e in errs if e <= 2.0)
+    within = sum(1 for e in errs if e <= WITHIN_M)
     # each hypothesis' own p_2m against "within 2 m of the truth", and how often the pose or one of them is
     hyp_p = [h.p_2m for s in scores for h in s.hypotheses]
-    hyp_hit = [h.pose.distance(s.truth) <= 2.0 for s in scores for h in s.hypotheses]
-    in_set = sum(1 for s in scores if s.pose_error_m <= 2.0 or any(h.pose.distance(s.truth) <= 2.0
+    hyp_hit = [h.pose.distance(s.truth) <= WITHIN_M for s in scores for h in s.hypotheses]
+    in_set = sum(1 for s in scores if s.pose_error_m <= WITHIN_M or any(h.pose.distance(s.truth) <= WITHIN_M
                                                                   for h in s.hypotheses))
-    off2 = [(s.p_2m or 0.0) for s in scores if not s.pose_error_m <= 2.0]
+    off2 = [(s.p_2m or 0.0) for s in scores if not s.pose_error_m <= WITHIN_M]
     return {"name": name, "preset": preset, "seeds": list(seeds), "n": n, "r2": within / max(n, 1),
             "integrity": m, "max_p_off_2m": max(off2) if off2 else None,
             "ece_noise_p95": float(np.percentile(noise, 95)) if len(noise) else None, "ece_noise_tail": noise_tail,

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from bevclassic import integrity
-from bevclassic.metrics import ece
+from bevclassic.metrics import WITHIN_M, ece
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -233,7 +233,7 @@ def ablation(tables, fam: str) -> None:
     the highest p_2m of a pose > 10 m off: all features, all but session 6's, the level-0 ratio."""
     X = np.array([r for t in tables for r in t["rows"]], float)
     err = np.array([e for t in tables for e in t["errors_m"]])
-    y = (err <= 2.0).astype(float)
+    y = (err <= WITHIN_M).astype(float)
     groups = [t["set"] for t in tables for _ in t["rows"]]
     new = ("coarse_gap", "latest_drop", "latest_gap")  # session 6: far look-alikes, the latest frame
     for name, cols in (("all", list(range(len(integrity.FEATURES)))),
@@ -321,7 +321,7 @@ def main(argv=None) -> int:
         tables = list(_common.pool_map(_collect, jobs, args.workers))
         X = np.array([r for t in tables for r in t["rows"]], float).round(6)
         err = np.array([e for t in tables for e in t["errors_m"]], float).round(3)
-        y = (err <= 2.0).astype(float)
+        y = (err <= WITHIN_M).astype(float)
         groups = [t["set"] for t in tables for _ in t["rows"]]
         cmd = _common.command_line(__file__, ["--family", *args.family], python=".venv/bin/python")
         code = _code_hash()

@@ -74,9 +74,11 @@ def _fit(rows) -> tuple[float, float, float, float]:
     """(slope, shift, nll before, nll after) by maximum likelihood."""
     from scipy.optimize import minimize
 
+    from bevclassic.metrics import WITHIN_M
+
     p = np.clip([r["p"] for r in rows], 1e-6, 1 - 1e-6)
     z, L = np.log(p / (1 - p)), np.array([r["scale"] for r in rows])
-    y = np.array([r["err"] <= 2.0 for r in rows], float)
+    y = np.array([r["err"] <= WITHIN_M for r in rows], float)
 
     def nll(theta):
         slope, shift = theta
@@ -89,10 +91,10 @@ def _fit(rows) -> tuple[float, float, float, float]:
 
 
 def _metrics(ps, errs) -> dict:
-    from bevclassic.metrics import ece
+    from bevclassic.metrics import WITHIN_M, ece
 
     ps, errs = np.asarray(ps, float), np.asarray(errs, float)
-    y = (errs <= 2.0).astype(float)
+    y = (errs <= WITHIN_M).astype(float)
     hi = ps >= 0.9
     return {"n": len(ps), "within_2m": float(y.mean()), "ece": ece(ps, y),
             "cov90": float(hi.mean()), "prec90": float(y[hi].mean()) if hi.any() else float("nan"),

@@ -29,6 +29,8 @@ import numpy as np
 
 from fit_p2m import FOLDS, PRESET, SETS, _code_hash, _git_commit, add_data_options, build
 
+from bevclassic.metrics import WITHIN_M  # a hypothesis is a hit this close to the truth (the p_2m's own 2 m)
+
 #: the tuning pool beside fit_p2m's sets: (name, kind, level, seed, samples, frames)
 POOL = {
     "fast": [*[(f"noisy_s{s}", "synth", "noisy", s, 40, 1) for s in range(70, 90)],
@@ -36,8 +38,6 @@ POOL = {
                for kind in ("av2-pit", "nuscenes-onenorth", "nuscenes-hollandvillage", "lanelet2-karlsruhe")]],
     "lidar": [(f"lidar_noisy_s{s}", "synth-lidar", "noisy", s, 30, 1) for s in range(26, 30)],
 }
-#: a hypothesis is a hit when it lies this close to the truth (the p_2m's own 2 m)
-HIT_M = 2.0
 
 
 def hypotheses_of(ds_dir: Path, family: str, frames: int) -> list[dict]:
@@ -65,10 +65,7 @@ def hypotheses_of(ds_dir: Path, family: str, frames: int) -> list[dict]:
 
 
 def _collect(job) -> dict:
-    spec, family, data, work = job
-    from _common import setup_process
-
-    setup_process()
+    spec, family, data, work = job  # (its process set up by the pool's initializer or by main)
     import hashlib
 
     from bevclassic import integrity
@@ -140,7 +137,7 @@ def fit_family(tables: list[dict]) -> dict:
 
     rows = [(t["set"], h) for t in tables for h in t["hypotheses"]]
     p = np.array([h["p"] for _, h in rows])
-    y = np.array([h["error_m"] <= HIT_M for _, h in rows], float)
+    y = np.array([h["error_m"] <= WITHIN_M for _, h in rows], float)
     pa = np.array([h["p_answer"] for _, h in rows])
     folds = folds_of([g for g, _ in rows])
     q = np.zeros_like(p)
@@ -177,7 +174,7 @@ def main(argv=None) -> int:
         fit = fit_family(tables)
         path = out_dir / f"{fam}_hypotheses.json"
         cv = {k: fit[k] for k in ("n", "positives", "hit_rate", "cv_table", "cv_recalibrated")}
-        print(f"{fam}: {fit['n']} hypotheses ({fit['positives']} within {HIT_M:g} m) of "
+        print(f"{fam}: {fit['n']} hypotheses ({fit['positives']} within {WITHIN_M:g} m) of "
               f"{sum(t['samples'] for t in tables)} queries; out of fold: table {fit['cv_table']}, recalibrated "
               f"{fit['cv_recalibrated']}; a {fit['intercept']:.4f} b {fit['slope']:.4f}", flush=True)
         if not fit["keep"]:
@@ -194,7 +191,7 @@ def main(argv=None) -> int:
                 "command": _common.command_line(__file__, ["--family", *args.family], python=".venv/bin/python"),
                 "commit": _git_commit(), "table": f"{fam}.json", "table_sha1": table_sha1,
                 "sets": [dict(zip(("name", "kind", "level", "seed", "samples", "frames"), s)) for s in specs],
-                "label": f"hypothesis within {HIT_M:g} m of the truth", **cv,
+                "label": f"hypothesis within {WITHIN_M:g} m of the truth", **cv,
                 "fitted": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         corr = integrity.HypothesisCorrection(fit["intercept"], fit["slope"], meta)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -328,3 +328,130 @@ def test_a_preset_file_that_is_not_json_is_named_as_such(tmp_path):
         resolve(f)
     with pytest.raises(ConfigError, match="unknown preset 'fsat'.*did you mean"):
         resolve("fsat")
+
+
+# --- review27 F12: fixes of session 26 that no test guarded ----------------------------------------------------
+def test_assess_reads_the_hypotheses_recalibration_of_the_segmenter_that_made_the_bev(monkeypatch):
+    """M1: without its segmenter a lidar BEV under auto got fast's recalibration."""
+    from conftest import junction_window
+
+    from bevclassic import integrity
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.raster import render_query
+    from bevclassic.stages import SensorInput
+
+    pose, window, grid = junction_window()
+    loc = Localizer(resolve("fast")[1])
+    r = loc.localize(SensorInput({}, {}, query=render_query(window, pose)), window, grid)
+    asked = []
+    real = integrity.load_hypothesis_correction
+    monkeypatch.setattr(integrity, "load_hypothesis_correction",
+                        lambda config, segmenter=None: asked.append(segmenter) or real(config, segmenter))
+    integrity.assess(r, window, loc.config, "lidar")
+    assert asked == ["lidar"]
+
+
+def test_eval_says_how_many_samples_a_table_was_never_fitted_on(tmp_path):
+    """M4: eval's 'N of M samples' note of camera BEVs rated by no table."""
+    import json
+
+    import bevclassic as bc
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=8, samples=1, level="noisy", sensors=("camera",), town_size_m=500.0,
+                  window_m=500.0)
+    path = tmp_path / "d" / "samples.jsonl"
+    lines = [json.loads(x) for x in path.read_text("utf-8").splitlines()]
+    for x in lines:
+        x.pop("query", None), x.pop("query_valid", None), x.pop("history", None)
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines), encoding="utf-8")
+    run = bc.evaluate(tmp_path / "d", tmp_path / "r")
+    note = json.loads((tmp_path / "r" / "metrics.json").read_text("utf-8"))["p_2m_uncalibrated"]
+    assert note.startswith("1 of 1 sample") and "camera BEVs" in note, note
+    assert run.metrics["p_2m_uncalibrated"] == note
+
+
+def test_a_kept_window_is_read_again_when_only_the_map_s_sidecar_changed(tmp_path):
+    """M5: the kept window's key holds the sidecar's signature: a map moved by its sidecar alone is the new map."""
+    import json
+    import os
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "d", seed=7, samples=1, level="clean", window_m=500.0)
+    loc = Localizer(resolve("fast", {"calibration": "none"})[1])
+    before = loc.localize_sample(Dataset(tmp_path / "d"), Dataset(tmp_path / "d").samples[0])
+    side = next((tmp_path / "d" / "maps").glob("*.json"))
+    meta = json.loads(side.read_text("utf-8"))
+    x0, y0, x1, y1 = meta["bounds"]
+    meta["bounds"] = [x0 - 10.0, y0, x1 - 10.0, y1]  # the same raster 10 m further west
+    side.write_text(json.dumps(meta), encoding="utf-8")
+    st = side.stat()
+    os.utime(side, ns=(st.st_atime_ns, st.st_mtime_ns + 5_000_000_000))
+    ds = Dataset(tmp_path / "d")
+    after = loc.localize_sample(ds, ds.samples[0])
+    assert before.ok and after.ok
+    assert after.pose.x - before.pose.x == pytest.approx(-10.0, abs=0.6)
+    assert after.pose.y == pytest.approx(before.pose.y, abs=0.6)
+
+
+def test_a_bool_option_built_directly_takes_a_bool_only():
+    """M9: a stage's bool field took anything."""
+    from bevclassic.errors import ConfigError
+    from bevclassic.retrieval.pyramid import PyramidRetriever
+
+    for bad in (1, 0.0, "yes", None):
+        with pytest.raises(ConfigError, match="coarse_subpixel"):
+            PyramidRetriever.Config(coarse_subpixel=bad)
+    assert PyramidRetriever.Config(coarse_subpixel=True).coarse_subpixel is True
+
+
+def test_the_hypotheses_fit_scores_a_set_anew_when_the_table_changed(tmp_path, monkeypatch):
+    """M11: a cached set is reused only for the same table (and code, spec and scripts)."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "eval"))
+    import fit_p2m_hypotheses as F
+
+    from bevclassic import integrity
+    from bevclassic.integrity import tables
+
+    spec = ("noisy_s70", "synth", "noisy", 70, 40, 1)
+    work = tmp_path / "w"
+    calls = []
+    monkeypatch.setattr(F, "build", lambda spec, data, work: calls.append(spec) or (_ for _ in ()).throw(
+        RuntimeError("built")))
+    # a cache written by this code for this table: served as it is
+    (tmp_path / "cal").mkdir()
+    (tmp_path / "cal" / "fast.json").write_bytes((tables.CALIBRATION_DIR / "fast.json").read_bytes())
+    monkeypatch.setattr(tables, "CALIBRATION_DIR", tmp_path / "cal")
+    monkeypatch.setattr(integrity, "CALIBRATION_DIR", tmp_path / "cal")
+    with pytest.raises(RuntimeError, match="built"):
+        F._collect((spec, "fast", tmp_path, work))
+    assert len(calls) == 1
+    import hashlib
+
+    table = (tmp_path / "cal" / "fast.json").read_bytes()
+    here = Path(F.__file__).resolve().parent
+    scripts = b"".join((here / n).read_bytes() for n in ("fit_p2m_hypotheses.py", "fit_p2m.py"))
+    code = ":".join((F._code_hash(), hashlib.sha1(table).hexdigest()[:12],
+                     hashlib.sha1(scripts + json.dumps(list(spec)).encode()).hexdigest()[:12]))
+    cache = work / "hypotheses" / "fast_noisy_s70.json"
+    cache.parent.mkdir(parents=True)
+    cache.write_text(json.dumps({"set": "noisy_s70", "code": code, "hypotheses": [], "samples": 40}))
+    assert F._collect((spec, "fast", tmp_path, work))["samples"] == 40 and len(calls) == 1
+    # the table refitted: scored anew
+    (tmp_path / "cal" / "fast.json").write_bytes(table.replace(b"\n", b"\n ", 1))
+    with pytest.raises(RuntimeError, match="built"):
+        F._collect((spec, "fast", tmp_path, work))
+    # another spec of the set: scored anew
+    (tmp_path / "cal" / "fast.json").write_bytes(table)
+    with pytest.raises(RuntimeError, match="built"):
+        F._collect(((*spec[:4], 80, 1), "fast", tmp_path, work))
+    assert len(calls) == 3
