@@ -455,3 +455,31 @@ def test_the_hypotheses_fit_scores_a_set_anew_when_the_table_changed(tmp_path, m
     with pytest.raises(RuntimeError, match="built"):
         F._collect(((*spec[:4], 80, 1), "fast", tmp_path, work))
     assert len(calls) == 3
+
+
+def test_a_dataset_kept_across_its_map_regenerated_in_place_reads_the_new_map(tmp_path):
+    """review27 F15: the Dataset served its old decoded map, and the index built from it was saved under the new
+    files' key, so every later run in any process loaded the wrong index."""
+    import cv2
+    import numpy as np
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.localizer import Localizer
+    from bevclassic.presets import resolve
+    from bevclassic.synth import write_dataset
+
+    write_dataset(tmp_path / "a", seed=7, samples=2, level="clean", town_size_m=500.0, window_m=500.0)
+    cfg = resolve("fast", {"calibration": "none"})[1]
+    ds = Dataset(tmp_path / "a")
+    loc = Localizer(cfg)
+    s = ds.samples[0]
+    loc.localize_sample(ds, s)
+    png = tmp_path / "a" / "maps" / "town.png"
+    bits = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(png), np.ascontiguousarray(bits[::-1, ::-1]))  # regenerated in place, turned round
+    again = loc.localize_sample(ds, s)  # the same Dataset object
+    assert np.array_equal(ds.load_map(s.map).layers, Dataset(tmp_path / "a").load_map(s.map).layers)
+    for cache in (tmp_path / "a").rglob("*.npz"):  # the index saved under the new key is the new map's
+        cache.unlink()
+    fresh = Localizer(cfg).localize_sample(Dataset(tmp_path / "a"), s)
+    assert again.pose.distance(fresh.pose) < 1e-6 and again.score == pytest.approx(fresh.score, abs=1e-9)

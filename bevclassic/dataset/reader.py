@@ -119,10 +119,10 @@ class Dataset:
                         self._check_inside(rel, key, line)
             self.samples.append(s)
         self._by_id = {s.id: s for s in self.samples}
-        self._map_cache: tuple[str, MapRaster] | None = None
+        self._map_cache: tuple[str, tuple, MapRaster] | None = None
         # the bitmask of the map whose windows were read last (one byte a pixel; the decoded map takes one a class)
-        self._bits_cache: tuple[str, np.ndarray] | None = None
-        self._frames: dict[str, MapFrame] = {}
+        self._bits_cache: tuple[str, tuple, np.ndarray] | None = None
+        self._frames: dict[str, tuple[tuple, MapFrame]] = {}
 
     def _read_header(self) -> DatasetHeader:
         path = self.root / "dataset.json"
@@ -213,10 +213,21 @@ class Dataset:
     def path(self, rel: str) -> Path:
         return self.root / rel
 
+    def _map_stamp(self, map_rel: str) -> tuple:
+        """The stat signatures of a map's raster and sidecar: what this Dataset read of a map (its frame, bits,
+        decoded layers) is read again once they change, so a folder regenerated in place is not served its old
+        map (and no index is built from the old pixels under the new files' key)."""
+        from ..mapindex import _signature
+
+        png = self.root / map_rel
+        return _signature(png), _signature(png.with_suffix(".json"))
+
     def map_frame(self, map_rel: str, *, sample: Sample | None = None) -> MapFrame:
         """The georeference of a base map, from its sidecar JSON (the PNG is not read)."""
-        if map_rel in self._frames:
-            return self._frames[map_rel]
+        stamp = self._map_stamp(map_rel)
+        got = self._frames.get(map_rel)
+        if got is not None and got[0] == stamp:
+            return got[1]
         line = sample.line if sample else None
         png = self.resolve(map_rel, key="map", line=line)
         sidecar = self.resolve(str(Path(map_rel).with_suffix(".json")), key="map", line=line)
@@ -226,27 +237,37 @@ class Dataset:
         if not sidecar.is_file():
             raise DatasetError(f"{not_a_file(sidecar, 'georeference sidecar')}: {sidecar}", **src)
         frame = read_georeference(sidecar)
-        self._frames[map_rel] = frame
+        self._frames[map_rel] = (stamp, frame)
         return frame
 
+    def _cached(self, cache, map_rel: str):
+        """What ``cache`` (``(map_rel, stamp, value)``) holds of this map as its files are now, else None."""
+        if cache is not None and cache[0] == map_rel and cache[1] == self._map_stamp(map_rel):
+            return cache[2]
+        return None
+
     def load_map(self, map_rel: str, *, sample: Sample | None = None) -> MapRaster:
-        if self._map_cache is not None and self._map_cache[0] == map_rel:
-            return self._map_cache[1]
+        got = self._cached(self._map_cache, map_rel)
+        if got is not None:
+            return got
+        stamp = self._map_stamp(map_rel)
         m = MapRaster(decode_bitmask(self._map_bits(map_rel, sample), len(self.classes)), self.classes,
                       self.map_frame(map_rel, sample=sample))
-        self._map_cache, self._bits_cache = (map_rel, m), None  # the decoded map serves the windows now
+        self._map_cache, self._bits_cache = (map_rel, stamp, m), None  # the decoded map serves the windows now
         return m
 
     def _map_bits(self, map_rel: str, sample: Sample | None) -> np.ndarray:
         """The map's (H, W) uint8 bitmask, read once while its windows are read."""
-        if self._bits_cache is not None and self._bits_cache[0] == map_rel:
-            return self._bits_cache[1]
+        got = self._cached(self._bits_cache, map_rel)
+        if got is not None:
+            return got
+        stamp = self._map_stamp(map_rel)
         frame = self.map_frame(map_rel, sample=sample)
         png = self.resolve(map_rel, key="map", line=sample.line if sample else None)
         self._check_map_header(map_rel, frame)  # before decoding: a wrong-size map is not allocated
         self._bits_cache = None  # the last map's goes before the next is read
-        self._bits_cache = (map_rel, read_bitmask_bits(png, len(self.classes)))
-        return self._bits_cache[1]
+        self._bits_cache = (map_rel, stamp, read_bitmask_bits(png, len(self.classes)))
+        return self._bits_cache[2]
 
     def window_bounds(self, sample: Sample) -> tuple[float, float, float, float]:
         _check_sample(sample)
@@ -299,8 +320,9 @@ class Dataset:
     def load_window(self, sample: Sample) -> tuple[MapRaster, SearchGrid]:
         """The map crop covering the sample's search window, and the window's grid."""
         grid = self.grid(sample)
-        if self._map_cache is not None and self._map_cache[0] == sample.map:  # decoded already (an index built)
-            return self._map_cache[1].crop(grid.window), grid
+        decoded = self._cached(self._map_cache, sample.map)
+        if decoded is not None:  # decoded already (an index built)
+            return decoded.crop(grid.window), grid
         # the window's pixels decoded alone: a narrow window of a city map took the whole map's stack (a byte a
         # pixel and class: 860 MB for a 6 km square at 0.5 m/px), its bitmask is a sixth of that
         rows, cols, frame = self.map_frame(sample.map, sample=sample).crop_slices(grid.window)
