@@ -64,6 +64,15 @@ def _check_sample(sample) -> None:
         raise TypeError(f"expected a Sample{hint}, got {type(sample).__name__} {sample!r:.60}")
 
 
+def _stat_signature(path: str) -> tuple | None:
+    """:func:`bevclassic.mapindex._signature` of a path given as a str (None when absent)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev)
+
+
 class Dataset:
     """A dataset in format v1, opened lazily: rasters load on demand.
 
@@ -217,10 +226,8 @@ class Dataset:
         """The stat signatures of a map's raster and sidecar: what this Dataset read of a map (its frame, bits,
         decoded layers) is read again once they change, so a folder regenerated in place is not served its old
         map (and no index is built from the old pixels under the new files' key)."""
-        from ..mapindex import _signature
-
-        png = self.root / map_rel
-        return _signature(png), _signature(png.with_suffix(".json"))
+        png = os.path.join(self._root_str, map_rel)  # (os.stat of a str: pathlib's objects cost as much again)
+        return _stat_signature(png), _stat_signature(os.path.splitext(png)[0] + ".json")
 
     def map_frame(self, map_rel: str, *, sample: Sample | None = None) -> MapFrame:
         """The georeference of a base map, from its sidecar JSON (the PNG is not read)."""
@@ -270,20 +277,24 @@ class Dataset:
         return self._bits_cache[2]
 
     def window_bounds(self, sample: Sample) -> tuple[float, float, float, float]:
+        return self._window_bounds(sample, None)
+
+    def _window_bounds(self, sample: Sample, frame: MapFrame | None) -> tuple[float, float, float, float]:
         _check_sample(sample)
         try:
-            return window_in(sample.window, self.map_frame(sample.map, sample=sample))
+            return window_in(sample.window, frame if frame is not None else self.map_frame(sample.map, sample=sample))
         except GridSpecError as e:
             raise self._grid_error(sample, e) from None
 
     def grid(self, sample: Sample) -> SearchGrid:
         """The sample's search grid: its window (default: the whole map) cut into
         ``grid_cells x grid_cells`` cells, or into cells of ``cell_m`` when the header has it."""
-        bounds = self.window_bounds(sample)  # inside its map: the window's own error first
+        _check_sample(sample)
+        frame = self.map_frame(sample.map, sample=sample)  # read once: each read checks the map's files
+        bounds = self._window_bounds(sample, frame)  # inside its map: the window's own error first
         cells = None if self.header.cell_m is not None else self.header.grid_cells
         try:
-            return grid_for(bounds, self.map_frame(sample.map, sample=sample), grid_cells=cells,
-                            cell_m=self.header.cell_m)
+            return grid_for(bounds, frame, grid_cells=cells, cell_m=self.header.cell_m)
         except GridSpecError as e:  # a window's edges then, no whole multiple of cell_m
             raise self._grid_error(sample, e, hint=" (dataset.json cell_m)") from None
 
