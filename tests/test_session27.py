@@ -483,3 +483,32 @@ def test_a_dataset_kept_across_its_map_regenerated_in_place_reads_the_new_map(tm
         cache.unlink()
     fresh = Localizer(cfg).localize_sample(Dataset(tmp_path / "a"), s)
     assert again.pose.distance(fresh.pose) < 1e-6 and again.score == pytest.approx(fresh.score, abs=1e-9)
+
+
+def test_plugins_says_why_a_stage_lists_no_options():
+    """review27 F13: a stage whose Config needs an option was listed as one without options, no word why."""
+    import subprocess
+    import sys
+
+    code = '''
+from dataclasses import dataclass
+from bevclassic import registry
+from bevclassic.cli import main
+
+@registry.register("aligner", "needs-model")
+class NeedsModel:
+    """An aligner that needs its model file."""
+    @dataclass(frozen=True)
+    class Config:
+        model_path: str
+    def __init__(self, config):
+        self.config = config
+    def align(self, query, window, grid, candidate):
+        raise NotImplementedError
+
+main(["plugins"])
+'''
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    lines = out.stdout.splitlines()
+    i = next(k for k, line in enumerate(lines) if "needs-model" in line)
+    assert "cannot be built without options" in lines[i + 1] and "model_path" in lines[i + 1], out.stdout

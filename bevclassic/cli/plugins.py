@@ -28,6 +28,8 @@ def run(args) -> int:
             for k, v in r["config"].items():
                 rng = r["ranges"].get(k)
                 print(f"      {k} = {json.dumps(v)}" + (f"   ({rng})" if rng and rng != "a finite number" else ""))
+            if r.get("config_error"):  # a Config with a required option: no defaults to list, and why
+                print(f"      ({r['config_error']})")
     for name, err in errors.items():
         print(f"plugin {name!r} failed to load: {err}")
     return 0
