@@ -63,10 +63,19 @@ class MissingExtraError(BevError, ImportError):
     """An optional dependency is not installed; the message names the extra."""
 
 
-def did_you_mean(name, choices, *, cutoff: float = 0.6) -> str:
-    """``"; did you mean 'x'?"`` for the choice closest to ``name`` (difflib, at ``cutoff``), else ``""``: the one
-    hint of every "unknown name" error."""
+def closest(name, choices, *, cutoff: float = 0.6) -> str | None:
+    """The choice ``name`` was likely meant as: one equal to it but for case, else the closest by difflib at
+    ``cutoff``; None when none is close."""
     import difflib
 
-    close = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=cutoff)
-    return f"; did you mean '{close[0]}'?" if close else ""
+    names = [str(c) for c in choices]
+    same = next((c for c in names if c.lower() == str(name).lower()), None)
+    close = difflib.get_close_matches(str(name), names, n=1, cutoff=cutoff)
+    return same or (close[0] if close else None)
+
+
+def did_you_mean(name, choices, *, cutoff: float = 0.6) -> str:
+    """``"; did you mean 'x'?"`` for the choice closest to ``name`` (:func:`closest`), else ``""``: the one
+    hint of every "unknown name" error."""
+    like = closest(name, choices, cutoff=cutoff)
+    return f"; did you mean '{like}'?" if like is not None else ""

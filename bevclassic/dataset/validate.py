@@ -259,9 +259,8 @@ def _look_alike_keys(samples_path: Path) -> list[str]:
     (``query_vaild``, ``Night``, ``T_ego_Lidar``): the format ignores unknown keys, so the query read as observed
     everywhere, the sample as daytime, the sweep as mounted at the ego origin, without a word. One warning per
     key and place, with the number of lines and the first; other unknown keys (another tool's) are not said."""
-    import difflib
-
     from .._io import read_jsonl
+    from ..errors import closest
 
     found: dict[tuple[str, str], list] = {}  # (where, key) -> [first line, lines, the key it looks like]
     likes: dict[tuple[str, str], str | None] = {}
@@ -278,8 +277,7 @@ def _look_alike_keys(samples_path: Path) -> list[str]:
                 walk(v, inner, line)
                 continue
             if (where, k) not in likes:  # once per key and place: another tool's key is on every line
-                like = next((c for c in known if c.lower() == k.lower()), None)
-                likes[where, k] = like or next(iter(difflib.get_close_matches(k, known, n=1, cutoff=0.8)), None)
+                likes[where, k] = closest(k, known, cutoff=0.8)
             like = likes[where, k]
             if like is not None:
                 entry = found.setdefault((where, k), [line, 0, like])
