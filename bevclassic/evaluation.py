@@ -889,13 +889,11 @@ def preset_changes(label: str, cfg: Mapping) -> list[str]:
         except (ConfigError, KeyError, TypeError, ValueError):
             return False
 
-    def walk(a, b, given, key: str) -> None:
-        # a change is said as the run's config spells it (given)
+    def walk(a, b, key: str) -> None:
         if isinstance(a, Mapping) and isinstance(b, Mapping):
             if a.get("name", b.get("name")) != b.get("name"):  # another stage: its name says it
                 out.append(f"{key}.name={b.get('name')}")
                 return
-            given = given if isinstance(given, Mapping) else {}
             for k in sorted(set(a) | set(b), key=str):
                 sub = f"{key}.{k}" if key else str(k)
                 if k == "options" and key in ("segmenter", "retriever", "aligner"):
@@ -907,14 +905,13 @@ def preset_changes(label: str, cfg: Mapping) -> list[str]:
                     for o in sorted(set(oa) | set(ob), key=str):
                         va, vb = oa.get(o, dflt.get(o)), ob.get(o, dflt.get(o))
                         if va != vb and not derived(key, b.get("name"), ob, o):
-                            shown = (given.get(k) or {}).get(o, vb)
-                            out.append(f"{sub}.{o}={shown if isinstance(shown, str) else json.dumps(shown)}")
+                            out.append(f"{sub}.{o}={vb if isinstance(vb, str) else json.dumps(vb)}")
                     continue
-                walk(a.get(k), b.get(k), given.get(k, b.get(k)), sub)
+                walk(a.get(k), b.get(k), sub)
         elif a != b:
-            out.append(f"{key}={given if isinstance(given, str) else json.dumps(given)}")
+            out.append(f"{key}={b if isinstance(b, str) else json.dumps(b)}")
 
-    walk(base, cfg, cfg, "")
+    walk(base, cfg, "")
     return out
 
 
