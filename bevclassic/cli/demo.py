@@ -126,13 +126,15 @@ def _run(args, out: Path, mine: list[Path], label: str, config: dict, localizer)
             what = "ok" if pred.ok else f"not localized: {pred.extra.get('reason', '?')}"
             print(f"{pred.id}: {what} ({pred.time_s:.2f} s)", file=sys.stderr)
 
+    def remark(text: str) -> None:  # above the progress bar: printed, it ran on after "1/2 [00:01<00:01, ...]"
+        tqdm.write(f"bevclassic demo: {text}", file=sys.stderr)
+
     try:
         run_ = evaluate(data, out / "eval", localizer, label=label, workers=args.workers,
                         on_start=lambda todo, done: bar.setdefault(
                             "b", tqdm(total=todo, unit="sample", desc="localizing", file=sys.stderr,
                                       disable=args.quiet or args.verbose)),
-                        on_result=on_result, on_note=lambda text: print(f"bevclassic demo: {text}",
-                                                                        file=sys.stderr))
+                        on_result=on_result, on_note=remark)
     finally:
         if "b" in bar:
             bar["b"].close()
