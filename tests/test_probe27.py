@@ -19,3 +19,53 @@ def test_a_demo_remark_starts_its_own_line_under_the_progress_bar(tmp_path, caps
     err = capsys.readouterr().err
     assert "bevclassic demo: frames=2, but 1 of 1 sample(s)" in err
     assert "]bevclassic demo" not in err and "localizing" in err, err
+
+
+# --- the AV2 builder: a torn pose feather, and a log holding two map archives --------------------------------
+def _av2_log_copy(tmp_path):
+    """A folder of links to the real AV2 log's files, which a test replaces one by one."""
+    import os
+
+    from conftest import real_data
+
+    src = real_data("av2-pit-7fab2350")
+    d = tmp_path / "log"
+    for f in src.rglob("*"):
+        if f.is_file():
+            (d / f.relative_to(src)).parent.mkdir(parents=True, exist_ok=True)
+            os.symlink(f, d / f.relative_to(src))
+    return src, d
+
+
+@pytest.mark.parametrize("cut", [5000, 6])
+def test_a_torn_av2_pose_feather_is_refused_naming_it(tmp_path, cut):
+    """`dataset av2 LOG` whose city_SE3_egovehicle.feather was cut short (a copy stopped): a pyarrow traceback
+    ("pyarrow.lib.ArrowInvalid: Not an Arrow file ..."); the lidar reader says the same of a torn sweep."""
+    pytest.importorskip("pyarrow")
+    from bevclassic.builders import build_av2
+    from bevclassic.errors import InputError
+
+    src, d = _av2_log_copy(tmp_path)
+    poses = d / "city_SE3_egovehicle.feather"
+    poses.unlink()
+    poses.write_bytes((src / poses.name).read_bytes()[:cut])
+    with pytest.raises(InputError, match="truncated|cannot read as feather") as e:
+        build_av2(d, tmp_path / "ds")
+    assert e.value.file.endswith("city_SE3_egovehicle.feather")
+    assert cli_main(["dataset", "av2", str(d), "--out", str(tmp_path / "ds2")]) == 1
+
+
+def test_an_av2_log_with_two_map_archives_is_refused(tmp_path):
+    """A log's map/ holding two log_map_archive_*.json (another log's copied in): the first by name was taken
+    without a word, the other one unread; a log has one map, and which is this log's only the user knows."""
+    from bevclassic.builders import build_av2
+    from bevclassic.errors import InputError
+
+    src, d = _av2_log_copy(tmp_path)
+    own = next((src / "map").glob("log_map_archive_*.json"))
+    other = d / "map" / "log_map_archive_0000aaaa-other-log____PIT_city_1.json"
+    other.write_bytes(own.read_bytes())
+    with pytest.raises(InputError, match="2 map archives") as e:
+        build_av2(d, tmp_path / "ds")
+    assert own.name in str(e.value) and other.name in str(e.value)
+    assert not (tmp_path / "ds").exists()

@@ -70,7 +70,9 @@ def read_av2_poses(logdir: str | Path) -> dict[int, np.ndarray]:
     src = av2_poses_file(logdir)  # the one choice of the file, which the builder's errors name too
     pf = _pyarrow_feather() if src == feather and feather.is_file() else None
     if pf is not None:
-        t = pf.read_table(feather)
+        from ..lidar.io import read_feather_table
+
+        t = read_feather_table(feather)
         need = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
         missing = [c for c in need if c not in t.column_names]
         if missing:
@@ -171,6 +173,9 @@ def build_av2(logdir, out, *, seed: int = 0, resolution: float = 0.5, window_m: 
     maps = sorted((logdir / "map").glob("log_map_archive_*.json"))
     if not maps:
         raise InputError("no map/log_map_archive_*.json in the log", file=logdir / "map")
+    if len(maps) > 1:  # the first by name was taken, the other unread: a log has one map, only the user knows which
+        raise InputError(f"{len(maps)} map archives in the log ({', '.join(m.name for m in maps)}): an Argoverse 2 "
+                         f"log has one; move the other log's out", file=logdir / "map")
     vmap = read_av2_map(maps[0])
     poses = read_av2_poses(logdir)
     poses_file = av2_poses_file(logdir)  # the one read: the derived JSON where pyarrow is missing

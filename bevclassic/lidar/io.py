@@ -829,17 +829,33 @@ def _ply_points(path: Path) -> tuple[int, dict]:
     return n, layout
 
 
-def _read_feather(path: Path, fmt: str):
-    feather = require("pyarrow.feather")
-    import pyarrow as pa
-
-    with open(path, "rb") as f:  # an Arrow IPC file starts and ends with ARROW1: "Not an Arrow file" of one cut
+def _check_feather_whole(path: Path) -> None:
+    """Refuse an Arrow IPC file cut short: it starts and ends with ARROW1, and pyarrow's "Not an Arrow file" of
+    one cut says neither what nor which."""
+    with open(path, "rb") as f:
         head = f.read(6)
         f.seek(max(0, path.stat().st_size - 6))
         if head == b"ARROW1" and f.read() != b"ARROW1":
             raise InputError("an Arrow (feather v2) file without its closing ARROW1 marker: a truncated file (copy "
                              "cut short?)", file=path)
 
+
+def read_feather_table(path: Path):
+    """The pyarrow table of the feather file ``path`` (a sweep, an AV2 log's poses); a torn file, or one that
+    is no feather, an InputError naming it."""
+    feather = require("pyarrow.feather")
+    _check_feather_whole(path)
+    try:
+        return feather.read_table(str(path))
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        raise InputError(f"cannot read as feather: {exc}", file=path) from None
+
+
+def _read_feather(path: Path, fmt: str):
+    require("pyarrow.feather")
+    import pyarrow as pa
+
+    _check_feather_whole(path)
     try:  # rows from the record batches' metadata (a feather v2 / Arrow IPC file), nothing read
         with pa.memory_map(str(path)) as src:
             rows = pa.ipc.open_file(src).count_rows()
@@ -847,7 +863,7 @@ def _read_feather(path: Path, fmt: str):
         rows = None
     if rows is not None:
         _check_points(rows, path, "rows")
-    table = feather.read_table(str(path))
+    table = read_feather_table(path)
     if rows is None:  # before the numpy copies (float64: 3 x 8 bytes a point)
         _check_points(table.num_rows, path, "rows")
     cols = set(table.column_names)
