@@ -177,9 +177,10 @@ ERROR_PREFIX = "error: "
 _STATE: dict = {}
 
 
-def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> dict:
+def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None, dataset=None) -> dict:
     """The dataset and localizer one process (or one Dask worker thread) localizes with (``localizer``:
-    one the caller built for ``config``, else one built here)."""
+    one the caller built for ``config``, else one built here; ``dataset``: the caller's open Dataset of
+    ``dataset_dir``, else one opened here)."""
     from .localizer import Localizer
 
     try:
@@ -188,7 +189,7 @@ def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, loc
         cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would fight them
     except Exception:  # noqa: BLE001 - threading tweak only
         pass
-    return {"dataset": Dataset(dataset_dir, allow_outside=allow_outside),
+    return {"dataset": dataset if dataset is not None else Dataset(dataset_dir, allow_outside=allow_outside),
             "localizer": localizer if localizer is not None else Localizer(config)}
 
 
@@ -209,9 +210,9 @@ def _cv2_threads_kept():
             cv2.setNumThreads(threads)
 
 
-def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> None:
+def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None, dataset=None) -> None:
     _STATE.clear()
-    _STATE.update(_open_state(dataset_dir, config, allow_outside, localizer))
+    _STATE.update(_open_state(dataset_dir, config, allow_outside, localizer, dataset))
 
 
 def _init_worker(dataset_dir: str, config: dict, allow_outside: bool = False,
@@ -796,7 +797,9 @@ def _run_samples(ds: Dataset, cfg: dict, ids: list[str], writer: PredictionWrite
         run_on_dask(scheduler, str(ds.root.resolve()), cfg, ids, writer, on_result, allow_outside=ds.allow_outside)
     elif workers <= 1 or len(ids) <= 1:
         with _cv2_threads_kept():
-            _init_state(str(ds.root), cfg, ds.allow_outside, localizer=localizer)
+            # the run's own Dataset: opening it again read samples.jsonl a second time (200,000 samples: 14 s and
+            # 310 MB more for `--limit 2`)
+            _init_state(str(ds.root), cfg, ds.allow_outside, localizer=localizer, dataset=ds)
             try:
                 for sid in ids:
                     pred = _localize_one(sid)

@@ -69,3 +69,24 @@ def test_an_av2_log_with_two_map_archives_is_refused(tmp_path):
         build_av2(d, tmp_path / "ds")
     assert own.name in str(e.value) and other.name in str(e.value)
     assert not (tmp_path / "ds").exists()
+
+
+# --- an in-process eval reads samples.jsonl once ------------------------------------------------------------
+def test_an_in_process_eval_opens_its_dataset_once(tmp_path, monkeypatch):
+    """`eval DATASET --limit 2` (one worker) of a 200,000-sample samples.jsonl: 34 s and 932 MB, of which 14 s and
+    310 MB were a second Dataset the in-process run opened beside the one eval had (17 s and 430 MB now)."""
+    import bevclassic as bc
+    from bevclassic import evaluation
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--seed", "3", "--town-size", "800",
+                     "-q"]) == 0
+    opened = []
+
+    class Counted(evaluation.Dataset):
+        def __init__(self, *a, **k):
+            opened.append(a[0])
+            super().__init__(*a, **k)
+
+    monkeypatch.setattr(evaluation, "Dataset", Counted)
+    run = bc.evaluate(tmp_path / "d", tmp_path / "r", workers=1, plots=False)
+    assert run.new == 2 and len(opened) == 1, opened
