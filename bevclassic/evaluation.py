@@ -90,6 +90,20 @@ class EvalRun:
     errors: int = 0   # samples of the run whose line is an error (raised), not a decline
     samples: int = 0  # samples of the run (after ``limit``)
 
+    def __repr__(self) -> str:
+        # a summary, as LocalizationResult's: the dataclass's own repr printed every split and reliability bin of
+        # metrics (10,000 characters for a notebook cell); the numbers are in .metrics and report.md
+        overall = (self.metrics.get("splits") or {}).get("overall") or {}
+        r2 = (overall.get("recall_m") or {}).get("2")
+        med = overall.get("median_error_m")
+        parts = [f"out={str(self.out)!r}", f"samples={self.samples}", f"new={self.new}", f"skipped={self.skipped}"]
+        parts += [f"{k}={v}" for k, v in (("retried", self.retried), ("errors", self.errors)) if v]
+        if r2 is not None:
+            parts.append(f"R@2m={100 * r2:.1f}%")
+        if med is not None:
+            parts.append(f"median_error={med:.2f} m")
+        return f"EvalRun({', '.join(parts)}, wall {self.wall_s:.1f} s, {len(self.files)} file(s))"
+
 
 def _round(v: float, nd: int = 5):
     return None if v is None or not math.isfinite(v) else round(float(v), nd)

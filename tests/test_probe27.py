@@ -90,3 +90,20 @@ def test_an_in_process_eval_opens_its_dataset_once(tmp_path, monkeypatch):
     monkeypatch.setattr(evaluation, "Dataset", Counted)
     run = bc.evaluate(tmp_path / "d", tmp_path / "r", workers=1, plots=False)
     assert run.new == 2 and len(opened) == 1, opened
+
+
+# --- bc.evaluate's result shows in a notebook as a short line ------------------------------------------------
+def test_an_eval_run_repr_is_a_summary_not_the_whole_metrics(tmp_path):
+    """`run = bc.evaluate(...)`, then `run` in a notebook cell: 10,000 characters of metrics.json's nested dicts
+    (every split, every reliability bin) on one line. LocalizationResult's repr is a summary; so is EvalRun's now,
+    its numbers those of metrics.json."""
+    import bevclassic as bc
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "--seed", "3", "--town-size", "800",
+                     "-q"]) == 0
+    run = bc.evaluate(tmp_path / "d", tmp_path / "r", workers=1, plots=False)
+    text = repr(run)
+    r2 = run.metrics["splits"]["overall"]["recall_m"]["2"]
+    assert len(text) < 400, text
+    assert "samples=2" in text and "new=2" in text and f"R@2m={100 * r2:.1f}%" in text and "'r'" not in text
+    assert str(tmp_path / "r") in text
