@@ -107,3 +107,27 @@ def test_an_eval_run_repr_is_a_summary_not_the_whole_metrics(tmp_path):
     assert len(text) < 400, text
     assert "samples=2" in text and "new=2" in text and f"R@2m={100 * r2:.1f}%" in text and "'r'" not in text
     assert str(tmp_path / "r") in text
+
+
+# --- `bevclassic index DATASET` checks its cache folder before building -------------------------------------
+@pytest.mark.parametrize("how", ["--out", "env"])
+def test_index_of_a_dataset_refuses_an_unwritable_cache_before_building(tmp_path, monkeypatch, capsys, how):
+    """`index d --out afile/cache` (or BEVCLASSIC_INDEX_CACHE=afile/c, or a read-only dataset folder): the index
+    was built (minutes on a city map), then "Not a directory: afile/cache" ("Read-only file system: d/.cache"),
+    naming neither what is wrong nor which. The single-map form checked its --out first already."""
+    from bevclassic import mapindex
+
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--town-size", "800",
+                     "-q"]) == 0
+    (tmp_path / "afile").write_text("x")
+    built = []
+    monkeypatch.setattr(mapindex, "build_and_save", lambda *a, **k: built.append(a) or pytest.fail("built"))
+    capsys.readouterr()
+    if how == "--out":
+        rc = cli_main(["index", str(tmp_path / "d"), "--out", str(tmp_path / "afile" / "cache")])
+    else:
+        monkeypatch.setenv("BEVCLASSIC_INDEX_CACHE", str(tmp_path / "afile" / "c"))
+        rc = cli_main(["index", str(tmp_path / "d")])
+    err = capsys.readouterr().err
+    assert rc == 2 and not built
+    assert "afile is a file, not a folder" in err, err

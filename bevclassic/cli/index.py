@@ -78,11 +78,14 @@ def run(args) -> int:
         folder = Path(args.out) if args.out else MI.cache_dir(ds.root)
         if folder.exists() and not folder.is_dir():  # said before building (minutes on a city map)
             return failed(args, f"--out {folder} is a file; a dataset's indexes go into a folder", 2)
-        from .._io import dangling_link
+        from .._io import check_out_dir
 
-        dangling = dangling_link(folder)
-        if dangling:  # the save would say only "File exists: FOLDER", after the build
-            return failed(args, f"the index folder cannot be created: {dangling}", 2)
+        try:  # the save said only "File exists" (a dangling link), "Not a directory" or "Read-only file system:
+            # FOLDER", after the build (minutes on a city map)
+            check_out_dir(folder, option="--out" if args.out else "the map index cache")
+        except InputError as e:
+            hint = "" if args.out else " (set BEVCLASSIC_INDEX_CACHE, or give --out, to a writable folder)"
+            return failed(args, f"{e}{hint}", 2)
         keys = {m: MI.index_key(ds.path(m), ds.classes, retriever) for m in dict.fromkeys(s.map for s in ds)}
         jobs = [(m, MI.cache_file(folder, m, key), key) for m, key in keys.items()]
         load = lambda m: ds.load_map(m)  # noqa: E731
