@@ -124,6 +124,12 @@ def not_a_file(path: str | Path, what: str = "file") -> str:
 SMALL_JSON_BYTES = 16 * 2 ** 20
 
 
+def _json_problem(e: json.JSONDecodeError) -> str:
+    """What the JSON decoder found, without the place: some of its messages end in "at" ("Unterminated string
+    starting at", "Invalid control character at"), which ours then said twice ("... at at column 274")."""
+    return e.msg.removesuffix(" at")
+
+
 def load_json(path: str | Path, *, what: str = "file", error: type[InputError] = InputError,
               max_bytes: int | None = None, too_big: str = "") -> Any:
     """Parse a JSON file; a missing file, malformed JSON or non-UTF-8 bytes raise ``error``
@@ -146,7 +152,7 @@ def load_json(path: str | Path, *, what: str = "file", error: type[InputError] =
     except DuplicateKeyError as e:
         raise error(duplicate_key_message(e), file=path, line=e.lineno, key=e.duplicate_key) from None
     except json.JSONDecodeError as e:
-        raise error(f"malformed JSON ({e.msg} at line {e.lineno} column {e.colno})",
+        raise error(f"malformed JSON ({_json_problem(e)} at line {e.lineno} column {e.colno})",
                     file=path, line=e.lineno) from None
     except UnicodeDecodeError as e:
         raise error(f"not a UTF-8 text file ({e.reason})", file=path) from None
@@ -189,7 +195,7 @@ def read_jsonl(path: str | Path, *, error: type[InputError] = DatasetError) -> I
         except DuplicateKeyError as e:
             raise error(duplicate_key_message(e), file=path, line=i, key=e.duplicate_key) from None
         except json.JSONDecodeError as e:
-            raise error(f"malformed JSON ({e.msg} at column {e.colno})", file=path, line=i) from None
+            raise error(f"malformed JSON ({_json_problem(e)} at column {e.colno})", file=path, line=i) from None
         except RecursionError:
             raise error("JSON nested too deeply", file=path, line=i) from None
 

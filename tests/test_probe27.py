@@ -131,3 +131,20 @@ def test_index_of_a_dataset_refuses_an_unwritable_cache_before_building(tmp_path
     err = capsys.readouterr().err
     assert rc == 2 and not built
     assert "afile is a file, not a folder" in err, err
+
+
+# --- a JSON error's place is said once ----------------------------------------------------------------------
+def test_a_torn_string_is_said_without_a_doubled_at(tmp_path):
+    """A samples.jsonl cut inside a string: "samples.jsonl:10: malformed JSON (Unterminated string starting at at
+    column 274)"; a sidecar with a tab inside a string: "(Invalid control character at at line 1 column 18)"."""
+    from bevclassic._io import load_json, read_jsonl
+    from bevclassic.errors import InputError
+
+    (tmp_path / "s.jsonl").write_text('{"id": "a"}\n{"id": "b", "map": "maps/to')
+    with pytest.raises(InputError) as e:
+        list(read_jsonl(tmp_path / "s.jsonl"))
+    assert e.value.line == 2 and "Unterminated string starting at column 20)" in str(e.value), str(e.value)
+    (tmp_path / "m.json").write_text('{"resolution_m": "0.5\t"}')
+    with pytest.raises(InputError) as e:
+        load_json(tmp_path / "m.json")
+    assert "Invalid control character at line 1 column 22)" in str(e.value), str(e.value)
