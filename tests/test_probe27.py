@@ -148,3 +148,28 @@ def test_a_torn_string_is_said_without_a_doubled_at(tmp_path):
     with pytest.raises(InputError) as e:
         load_json(tmp_path / "m.json")
     assert "Invalid control character at line 1 column 22)" in str(e.value), str(e.value)
+
+
+# --- validate: a query that observed nothing, or holds no class, is said ------------------------------------
+def test_validate_names_a_query_every_localizer_declines(tmp_path):
+    """A query PNG of zeros (an exporter that cast probabilities to uint8) and a query_valid of zeros (a mask
+    written inverted) were "valid" without a word; eval then declined them ("query has no structure inside its
+    valid area", "(almost) no valid pixels"). validate said it already of a history frame's empty mask."""
+    import cv2
+
+    from bevclassic.dataset.validate import validate_dataset
+
+    d = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(d), "--samples", "3", "--seed", "3", "--town-size", "800", "-q"]) == 0
+    rows = [json.loads(line) for line in (d / "samples.jsonl").read_text().splitlines()]
+    cv2.imwrite(str(d / "queries" / "zero.png"), np.zeros((200, 200), np.uint8))
+    rows[1]["query"] = "queries/zero.png"
+    rows[1].pop("query_valid", None)
+    rows[2]["query_valid"] = "queries/zero.png"
+    (d / "samples.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    ds, errors, summary = validate_dataset(d)
+    assert not errors
+    said = [w for w in summary["warnings"] if "samples.jsonl" in w]
+    assert len(said) == 2, said
+    assert "samples.jsonl:2, key 'query'" in said[0] and "no class" in said[0]
+    assert "samples.jsonl:3, key 'query_valid'" in said[1] and "observed nothing" in said[1]

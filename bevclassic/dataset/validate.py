@@ -108,6 +108,15 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
             if deep and s.query is not None:
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
+                # legal, but every localizer declines it: said of a history frame's empty mask, not of the query's
+                if not q.valid.any():
+                    warnings.append(str(DatasetError(
+                        "observed nothing (its validity mask is all 0; a mask written inverted?): the localizer "
+                        "declines the sample", file=samples_path, line=s.line, key="query_valid")))
+                elif not (q.layers[:, q.valid] >= 0.5).any():
+                    warnings.append(str(DatasetError(
+                        "holds no class where it was observed (every pixel 0; probabilities cast to integers?): "
+                        "the localizer declines the sample", file=samples_path, line=s.line, key="query")))
                 if s.history:
                     for j, hq, rel in ds.iter_history(s):  # a frame of another shape: iter_history's error
                         if not hq.valid.any():  # a drop-out: nothing to place, whatever its rel_pose
