@@ -173,3 +173,15 @@ def test_validate_names_a_query_every_localizer_declines(tmp_path):
     assert len(said) == 2, said
     assert "samples.jsonl:2, key 'query'" in said[0] and "no class" in said[0]
     assert "samples.jsonl:3, key 'query_valid'" in said[1] and "observed nothing" in said[1]
+
+
+# --- localize --id "" is a usage error -----------------------------------------------------------------------
+def test_localize_of_an_empty_id_is_a_usage_error(tmp_path, capsys):
+    """`localize d --id "$ID" --out b` with ID unset: exit 1, "no sample with id ''", after the dataset was read
+    (bev said "a dataset folder needs --id", exit 2, and an empty path is a usage error everywhere)."""
+    assert cli_main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "--seed", "3", "--town-size", "800",
+                     "-q"]) == 0
+    capsys.readouterr()
+    assert cli_main(["localize", str(tmp_path / "d"), "--id", " ", "--out", str(tmp_path / "b")]) == 2
+    assert "--id: an empty sample id (an unset variable in a script?)" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()

@@ -22,6 +22,8 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+    if not args.sample_id.strip():  # "$ID" unset: was "no sample with id ''" (exit 1), after reading the dataset
+        return failed(args, "--id: an empty sample id (an unset variable in a script?)", 2)
     check_out_dir(args.out)  # before any work
     check_own_folder(args.out, "bundle.json", "localize bundle")
     from ..config import parse_overrides
