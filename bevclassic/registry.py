@@ -19,7 +19,7 @@ from .config import from_mapping, to_mapping
 from .errors import ConfigError, did_you_mean
 
 __all__ = ["KINDS", "register", "get", "create", "available", "plugin_errors", "describe",
-           "load_plugins", "query_resolutions", "map_resolutions", "option_ranges"]
+           "load_plugins", "query_resolutions", "reads_query_raster", "map_resolutions", "option_ranges"]
 
 KINDS = ("segmenter", "retriever", "aligner")
 ENTRY_POINT_GROUP = "bevclassic.plugins"
@@ -211,6 +211,12 @@ def map_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
     return tuple(sorted(set(_resolution_values(cfg))))
 
 
+def reads_query_raster(config: Mapping[str, Any]) -> bool:
+    """Whether a localizer config reads the sample's query raster as it is: its segmenter is ``query``, or
+    ``auto`` (the query raster wherever a sample has one); a sensor segmenter builds its own BEV."""
+    return (config.get("segmenter") or {}).get("name", "query") in ("query", "auto")
+
+
 def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
     """Resolutions (m/px) to which a localizer config's retriever block-averages the
     sample's query raster, so each query edge must be a whole multiple of each.
@@ -220,8 +226,8 @@ def query_resolutions(config: Mapping[str, Any]) -> tuple[float, ...]:
     query raster is not used as is (a sensor segmenter builds its own BEV); ``auto``
     uses the query raster wherever a sample has one.
     """
-    seg, ret = config.get("segmenter") or {}, config.get("retriever") or {}
-    if seg.get("name", "query") not in ("query", "auto") or "name" not in ret:
+    ret = config.get("retriever") or {}
+    if not reads_query_raster(config) or "name" not in ret:
         return ()
     cfg = from_mapping(get("retriever", ret["name"]).cls.Config, ret.get("options") or {},
                        where=f"retriever[{ret['name']}]")

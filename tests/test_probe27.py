@@ -173,6 +173,8 @@ def test_validate_names_a_query_every_localizer_declines(tmp_path):
     assert len(said) == 2, said
     assert "samples.jsonl:2, key 'query'" in said[0] and "no class" in said[0]
     assert "samples.jsonl:3, key 'query_valid'" in said[1] and "observed nothing" in said[1]
+    # a config that builds its BEV from sensors reads no query raster (validate --preset lidar): nothing to say
+    assert not [w for w in validate_dataset(d, reads_query=False)[2]["warnings"] if "samples.jsonl" in w]
 
 
 # --- localize --id "" is a usage error -----------------------------------------------------------------------

@@ -40,7 +40,7 @@ def run(args) -> int:
     from ..errors import ConfigError
     from ..localizer import Localizer
     from ..presets import resolve
-    from ..registry import query_resolutions
+    from ..registry import query_resolutions, reads_query_raster
 
     try:
         _, config = resolve(args.preset, parse_overrides(args.overrides))
@@ -54,7 +54,7 @@ def run(args) -> int:
         return failed(args, str(e), 2)  # with --json, the report's own shape
     ds, errors, summary = validate_dataset(args.dataset, deep=not args.shallow,
                                            allow_outside=args.allow_outside_paths,
-                                           query_resolutions_m=resolutions)
+                                           query_resolutions_m=resolutions, reads_query=reads_query_raster(config))
     if ds is not None:  # eval's own check: `validate --preset lidar` said valid where eval refused every sample
         from ..errors import DatasetError
         from ..evaluation import _preflight, reads_own_classes

@@ -17,7 +17,8 @@ __all__ = ["validate_dataset", "SWEEP_REACH_M"]
 
 
 def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool = False,
-                     query_resolutions_m: Sequence[float] = ()) -> tuple[Dataset | None, list[str], dict]:
+                     query_resolutions_m: Sequence[float] = (),
+                     reads_query: bool = True) -> tuple[Dataset | None, list[str], dict]:
     """Check a dataset against format v1.
 
     Returns ``(dataset or None, errors, summary)``. With ``deep`` every referenced file
@@ -27,7 +28,9 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
     ``summary["warnings"]`` lists what the format allows but is likely a mistake (a true
     pose outside the sample's search window), each naming file, line and key.
     An error of a map is reported once, with the number of samples that use the map (so is a grid the map's
-    bounds cannot be cut into, with the number of samples that search the whole map).
+    bounds cannot be cut into, with the number of samples that search the whole map). ``reads_query`` False (a
+    config whose segmenter builds its BEV from sensors, :func:`~bevclassic.registry.reads_query_raster`): a query
+    raster that observed nothing, or holds no class, is not warned of, as nothing reads it.
     """
     errors: list[str] = []
     warnings: list[str] = []
@@ -108,15 +111,16 @@ def validate_dataset(root: str | Path, *, deep: bool = True, allow_outside: bool
             if deep and s.query is not None:
                 ds.check_query_shape(s, query_resolutions_m)
                 q = ds.load_query(s)
-                # legal, but every localizer declines it: said of a history frame's empty mask, not of the query's
-                if not q.valid.any():
-                    warnings.append(str(DatasetError(
-                        "observed nothing (its validity mask is all 0; a mask written inverted?): the localizer "
-                        "declines the sample", file=samples_path, line=s.line, key="query_valid")))
-                elif not (q.layers[:, q.valid] >= 0.5).any():
-                    warnings.append(str(DatasetError(
-                        "holds no class where it was observed (every pixel 0; probabilities cast to integers?): "
-                        "the localizer declines the sample", file=samples_path, line=s.line, key="query")))
+                # legal, but a localizer that reads it declines the sample: said of a history frame's empty mask,
+                # not of the query's
+                empty = None if not reads_query else (
+                    ("query_valid", "observed nothing (its validity mask is all 0; a mask written inverted?)")
+                    if not q.valid.any() else
+                    ("query", "holds no class where it was observed (every pixel 0; probabilities cast to integers?)")
+                    if not (q.layers[:, q.valid] >= 0.5).any() else None)
+                if empty:
+                    warnings.append(str(DatasetError(f"{empty[1]}: a localizer that reads the query declines the "
+                                                     f"sample", file=samples_path, line=s.line, key=empty[0])))
                 if s.history:
                     for j, hq, rel in ds.iter_history(s):  # a frame of another shape: iter_history's error
                         if not hq.valid.any():  # a drop-out: nothing to place, whatever its rel_pose
