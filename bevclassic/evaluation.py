@@ -90,6 +90,20 @@ class EvalRun:
     errors: int = 0   # samples of the run whose line is an error (raised), not a decline
     samples: int = 0  # samples of the run (after ``limit``)
 
+    def __repr__(self) -> str:
+        # a summary, as LocalizationResult's: the dataclass's own repr printed every split and reliability bin of
+        # metrics (10,000 characters for a notebook cell); the numbers are in .metrics and report.md
+        overall = (self.metrics.get("splits") or {}).get("overall") or {}
+        r2 = (overall.get("recall_m") or {}).get("2")
+        med = overall.get("median_error_m")
+        parts = [f"out={str(self.out)!r}", f"samples={self.samples}", f"new={self.new}", f"skipped={self.skipped}"]
+        parts += [f"{k}={v}" for k, v in (("retried", self.retried), ("errors", self.errors)) if v]
+        if r2 is not None:
+            parts.append(f"R@2m={100 * r2:.1f}%")
+        if med is not None:
+            parts.append(f"median_error={med:.2f} m")
+        return f"EvalRun({', '.join(parts)}, wall {self.wall_s:.1f} s, {len(self.files)} file(s))"
+
 
 def _round(v: float, nd: int = 5):
     return None if v is None or not math.isfinite(v) else round(float(v), nd)
@@ -177,9 +191,10 @@ ERROR_PREFIX = "error: "
 _STATE: dict = {}
 
 
-def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> dict:
+def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None, dataset=None) -> dict:
     """The dataset and localizer one process (or one Dask worker thread) localizes with (``localizer``:
-    one the caller built for ``config``, else one built here)."""
+    one the caller built for ``config``, else one built here; ``dataset``: the caller's open Dataset of
+    ``dataset_dir``, else one opened here)."""
     from .localizer import Localizer
 
     try:
@@ -188,7 +203,7 @@ def _open_state(dataset_dir: str, config: dict, allow_outside: bool = False, loc
         cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would fight them
     except Exception:  # noqa: BLE001 - threading tweak only
         pass
-    return {"dataset": Dataset(dataset_dir, allow_outside=allow_outside),
+    return {"dataset": dataset if dataset is not None else Dataset(dataset_dir, allow_outside=allow_outside),
             "localizer": localizer if localizer is not None else Localizer(config)}
 
 
@@ -209,9 +224,9 @@ def _cv2_threads_kept():
             cv2.setNumThreads(threads)
 
 
-def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None) -> None:
+def _init_state(dataset_dir: str, config: dict, allow_outside: bool = False, localizer=None, dataset=None) -> None:
     _STATE.clear()
-    _STATE.update(_open_state(dataset_dir, config, allow_outside, localizer))
+    _STATE.update(_open_state(dataset_dir, config, allow_outside, localizer, dataset))
 
 
 def _init_worker(dataset_dir: str, config: dict, allow_outside: bool = False,
@@ -796,7 +811,9 @@ def _run_samples(ds: Dataset, cfg: dict, ids: list[str], writer: PredictionWrite
         run_on_dask(scheduler, str(ds.root.resolve()), cfg, ids, writer, on_result, allow_outside=ds.allow_outside)
     elif workers <= 1 or len(ids) <= 1:
         with _cv2_threads_kept():
-            _init_state(str(ds.root), cfg, ds.allow_outside, localizer=localizer)
+            # the run's own Dataset: opening it again read samples.jsonl a second time (200,000 samples: 14 s and
+            # 310 MB more for `--limit 2`)
+            _init_state(str(ds.root), cfg, ds.allow_outside, localizer=localizer, dataset=ds)
             try:
                 for sid in ids:
                     pred = _localize_one(sid)
