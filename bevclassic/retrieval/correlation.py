@@ -139,12 +139,11 @@ class CorrelationRetriever:
         rotation_chunk: int = option(8, ge=1, le=MAX_ROTATION_CHUNK)
 
         def __post_init__(self):
-            check_options(self, "retriever[correlation]")  # the option() ranges also for Config(...) built directly
-            if not self.resolution > 0:
-                raise ValueError("resolution must be positive")
-            for name in ("max_candidates", "headings_per_candidate", "rotation_chunk", "supersample"):
-                if getattr(self, name) < 1:
-                    raise ValueError(f"{name} must be >= 1")
+            # every option's range (option() or the naming rules: resolution > 0, the counts >= 1), also for
+            # Config(...) built directly; then the channels, as the pyramid's Config does: an unknown class, a
+            # negative weight or no positive one failed only when the stage was built
+            check_options(self, "retriever[correlation]")
+            F.parse_channels(self.channels, where="retriever[correlation].channels")
 
     def __init__(self, config: "CorrelationRetriever.Config | None" = None):
         self.config = config or self.Config()
