@@ -236,7 +236,7 @@ def test_level_fields_are_config_options_checked_by_check_options():
     assert LEVELS["clean"].range_m == math.inf
     with pytest.raises(ConfigError, match=r"level 'x'\.smear_px: 101 is out of range"):
         CorruptionLevel("x", smear_px=101)
-    with pytest.raises(ConfigError, match=r"level 'x'\.ego_footprint: expected true or false, got 'no'"):
+    with pytest.raises(ConfigError, match=r"level 'x'\.ego_footprint: expected bool, got str 'no'"):
         CorruptionLevel("x", ego_footprint="no")
 
 
@@ -267,9 +267,9 @@ def test_level_pairs_from_python_lists_become_tuples_and_bad_types_are_named():
 
     lv = dataclasses.replace(LEVELS["noisy"], name="l", spurious_radius_m=[1, 2])
     assert lv.spurious_radius_m == (1, 2) and isinstance(hash(lv), int)
-    for kw, msg in ((dict(morph_px=True), "morph_px: expected a whole number, got True"),
+    for kw, msg in ((dict(morph_px=True), "morph_px: expected int, got bool True"),
                     (dict(occlusion_sectors=(0.5, 2)), "occlusion_sectors: expected a [low, high] pair of whole"),
                     (dict(spurious_radius_m=(1.0, 2.0, 3.0)), "spurious_radius_m: expected a [low, high] pair"),
-                    (dict(name=None), "level.name: expected a string")):
+                    (dict(name=None), "level.name: expected str, got NoneType None")):
         with pytest.raises(ConfigError, match=__import__("re").escape(msg)):
             CorruptionLevel(**{"name": "x", **kw})

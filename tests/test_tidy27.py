@@ -51,3 +51,53 @@ def test_correlation_config_ranges_are_check_options(option, value):
 
     with pytest.raises(ConfigError, match=rf"retriever\[correlation\]\.{option}: 0(\.0)? is out of range"):
         CorrelationRetriever.Config(**{option: value})
+
+
+# --- item 4: a corruption level of numpy numbers --------------------------------------------------------------------
+def test_a_level_of_numpy_numbers_is_the_level_of_python_numbers(tmp_path):
+    from bevclassic.synth import write_dataset
+    from bevclassic.synth.corrupt import LEVELS, corrupt
+
+    base = LEVELS["noisy"]
+    plain = dataclasses.replace(base, name="mine", marking_drop=0.5, morph_px=2, occlusion_sectors=(1, 3),
+                                spurious_radius_m=(1.0, 2.5), ego_footprint=True)
+    computed = dataclasses.replace(base, name=np.str_("mine"), marking_drop=np.float64(0.5), morph_px=np.int64(2),
+                                   occlusion_sectors=(np.int64(1), np.int32(3)),
+                                   spurious_radius_m=[np.float32(1.0), np.float64(2.5)], ego_footprint=np.True_)
+    assert computed == plain and hash(computed) == hash(plain)
+    assert type(computed.morph_px) is int and type(computed.marking_drop) is float
+    assert [type(v) for v in computed.occlusion_sectors] == [int, int] and type(computed.ego_footprint) is bool
+    # what the level does is the same, and synth.json records numbers (np.int64 would be written as the string "2")
+    from bevclassic.synth.town import make_town
+
+    town = make_town(2, size_m=600.0)
+    from bevclassic.geometry import EgoFrame, Pose2D
+
+    q = town.render(Pose2D(300.0, 300.0, 0.3), EgoFrame.square(100.0, 0.5))
+    a = corrupt(q, plain, np.random.default_rng(4))
+    b = corrupt(q, computed, np.random.default_rng(4))
+    assert np.array_equal(a.layers, b.layers) and np.array_equal(a.valid, b.valid)
+    write_dataset(tmp_path / "d", seed=2, samples=1, level=dataclasses.replace(base, name="np", morph_px=np.int64(2),
+                                                                              marking_drop=np.float32(0.5)),
+                  town=town, window_m=500.0)
+    level = json.loads((tmp_path / "d" / "synth.json").read_text())["level"]
+    assert level["morph_px"] == 2 and type(level["morph_px"]) is int and level["marking_drop"] == 0.5
+
+
+@pytest.mark.parametrize("kw, said", [
+    (dict(morph_px=np.int64(10 ** 6)), "level 'x'.morph_px: 1000000 is out of range (allowed: in [0, 100])"),
+    (dict(jitter_px=np.float32("nan")), "level 'x'.jitter_px: nan is out of range"),
+    (dict(marking_drop=np.bool_(True)), "level 'x'.marking_drop: expected float, got bool True"),  # bool: no number
+    (dict(morph_px=True), "level 'x'.morph_px: expected int, got bool True"),
+    (dict(morph_px=np.float64(2.0)), "level 'x'.morph_px: expected int, got float 2.0"),
+    (dict(occlusion_sectors=(np.float64(1.0), 2)), "level 'x'.occlusion_sectors: expected a [low, high] pair of "
+                                                   "whole numbers"),
+    (dict(spurious_radius_m=(np.True_, 2.0)), "level 'x'.spurious_radius_m: expected a [low, high] pair of numbers"),
+    (dict(ego_footprint="no"), "level 'x'.ego_footprint: expected bool, got str 'no'"),
+])
+def test_a_level_of_numpy_numbers_is_still_checked(kw, said):
+    from bevclassic.synth.corrupt import CorruptionLevel
+
+    with pytest.raises(ConfigError) as e:
+        CorruptionLevel("x", **kw)
+    assert said in str(e.value)

@@ -64,6 +64,7 @@ never changed.
 from __future__ import annotations
 
 import math
+import numbers
 import typing
 from dataclasses import dataclass, fields, replace
 
@@ -94,15 +95,13 @@ class _PositiveOrUnlimited(Range):
 
 
 _UNLIMITED = _PositiveOrUnlimited(0.0, lo_open=True)
-#: what a level's field of each annotation holds (a level file's values are converted by config.from_mapping
-#: first, so a file's "0.5" or "no" is its number or false)
-_WANT = {float: "a number", int: "a whole number", bool: "true or false", str: "a string"}
 
 
-def _is(v, tp) -> bool:
-    if tp is bool or tp is str:
-        return isinstance(v, tp)
-    return isinstance(v, (int, float) if tp is float else int) and not isinstance(v, bool)
+def _number_of(v, kind) -> bool:
+    """Whether ``v`` is a number of ``kind`` for a [low, high] pair (check_options types plain fields only):
+    an int (numpy's too, as a Python int after :meth:`CorruptionLevel.__post_init__`) for ``int``, any real for
+    ``float``; a bool is neither."""
+    return isinstance(v, numbers.Integral if kind is int else numbers.Real) and not isinstance(v, (bool, np.bool_))
 
 
 @dataclass(frozen=True)
@@ -136,23 +135,27 @@ class CorruptionLevel:
     ego_footprint: bool = False
 
     def __post_init__(self):
-        # types first (a level built in Python skips from_mapping's conversion): a "0.5" or "no" must not
-        # become a traceback or true; then every range (kernels and shape counts bounded: morph_px=100000
-        # was a cv2.error asking 34 GB, a mean of 1e9 blobs ran past any patience)
+        # a numpy number (a level computed with numpy) is stored as the Python number it is: check_options ranges
+        # Python ints and floats, and synth.json wrote np.int64(2) as the string "2"; then the [low, high] pairs,
+        # which check_options does not type; then check_options: every plain field's type (a "0.5" or "no"
+        # is no number or bool, True no number: a level built in Python skips from_mapping's conversion) and
+        # every range (kernels and shape counts bounded: morph_px=100000 was a cv2.error asking 34 GB, a mean of
+        # 1e9 blobs ran past any patience)
         where = f"level {self.name!r}" if isinstance(self.name, str) else "level"
         hints = typing.get_type_hints(CorruptionLevel)
         for f in fields(self):
             v, tp = getattr(self, f.name), hints[f.name]
             if typing.get_origin(tp) is tuple:  # a [low, high] pair
                 kind = typing.get_args(tp)[0]
-                if not (isinstance(v, (tuple, list)) and len(v) == 2 and all(_is(x, kind) for x in v)):
+                if not (isinstance(v, (tuple, list)) and len(v) == 2 and all(_number_of(x, kind) for x in v)):
                     raise ConfigError(f"{where}.{f.name}: expected a [low, high] pair of "
                                       f"{'whole numbers' if kind is int else 'numbers'}, got {v!r}")
+                v = tuple(x.item() if isinstance(x, np.generic) else x for x in v)
                 if not v[0] <= v[1]:
                     raise ConfigError(f"{where}.{f.name}: [low, high] needs low <= high, got {list(v)}")
-                object.__setattr__(self, f.name, tuple(v))  # a list from Python code: hashable as the rest
-            elif not _is(v, tp):
-                raise ConfigError(f"{where}.{f.name}: expected {_WANT[tp]}, got {v!r}")
+                object.__setattr__(self, f.name, v)  # a list from Python code: hashable as the rest
+            elif isinstance(v, np.generic):
+                object.__setattr__(self, f.name, v.item())
         check_options(self, where)
 
     @classmethod
