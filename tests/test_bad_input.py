@@ -481,8 +481,8 @@ def test_raster_guard_covers_segmenters_towns_and_search_canvases():
 
 
 @pytest.mark.parametrize("argv,fragment", [
-    (["--window", "300"], "must exceed twice the paper's prior error"),   # a ValueError traceback before
-    (["--window", "900", "--town-size", "600"], "larger than --town-size"),
+    (["--window", "300"], "--window 300 m must be wider than twice the position error of +-200 m"),  # traceback
+    (["--window", "900", "--town-size", "600"], "--window 900 m is larger than the town (600 m x 600 m)"),
 ])
 def test_synth_window_checks_are_one_line_errors(tmp_path, capsys, argv, fragment):
     assert main(["synth", "--out", str(tmp_path / "d"), "--samples", "2", "-q", *argv]) == 2

@@ -101,3 +101,28 @@ def test_a_level_of_numpy_numbers_is_still_checked(kw, said):
     with pytest.raises(ConfigError) as e:
         CorruptionLevel("x", **kw)
     assert said in str(e.value)
+
+
+# --- item 3: one check of the synthetic window, the library's, which the CLI reports -------------------------------
+def test_write_dataset_names_window_m_of_a_window_off_the_pixels(tmp_path):
+    from bevclassic.synth import write_dataset
+
+    with pytest.raises(ValueError, match=r"^window_m 450\.3 m is not a whole number of the town's 0\.5 m pixels$"):
+        write_dataset(tmp_path / "d", seed=3, samples=1, town_size_m=500.0, window_m=450.3)  # was "query extent"
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--window", "900", "--town-size", "600"], "--window 900 m is larger than the town (600 m x 600 m)"),
+    (["--window", "400"], "--window 400 m must be wider than twice the position error of +-200 m (the truth would "
+                          "fall outside the window)"),
+    (["--window", "450.3"], "--window 450.3 m is not a whole number of the town's 0.5 m pixels"),
+    (["--window", "-1"], "--window must be a positive number of metres, got -1"),
+])
+def test_synth_cli_reports_the_library_window_check(tmp_path, capsys, args, said):
+    from bevclassic.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "d"), "--samples", "1", "-q", *args]) == 2
+    err = capsys.readouterr().err
+    assert said in err and "Traceback" not in err
+    assert not (tmp_path / "d").exists()

@@ -87,22 +87,19 @@ def run(args) -> int:
         return failed(args, str(e), 2)
     from ..geometry import EgoFrame
 
-    for flag, metres in (("--town-size", args.town_size), ("--window", args.window)):
-        # nan passed every comparison below, and nan, inf or 450.3 m was a traceback from the window sampler
-        if not (math.isfinite(metres) and metres > 0):
-            return failed(args, f"{flag} must be a positive number of metres, got {metres:g}", 2)
-        try:
-            EgoFrame.square(metres, 0.5)
-        except ValueError:
-            return failed(args, f"{flag} {metres:g} m is not a whole number of the town's 0.5 m pixels", 2)
-    if args.window > args.town_size:
-        return failed(args, f"--window {args.window:g} m is larger than --town-size "
-                      f"{args.town_size:g} m", 2)
-    from ..synth.search_window import PAPER_MAX_OFFSET_M
+    # nan passed every comparison below, and nan, inf or 800.3 m was a traceback from the map's frame
+    if not (math.isfinite(args.town_size) and args.town_size > 0):
+        return failed(args, f"--town-size must be a positive number of metres, got {args.town_size:g}", 2)
+    try:
+        EgoFrame.square(args.town_size, 0.5)
+    except ValueError:
+        return failed(args, f"--town-size {args.town_size:g} m is not a whole number of the town's 0.5 m pixels", 2)
+    from ..synth.dataset import check_window
 
-    if args.window <= 2 * PAPER_MAX_OFFSET_M:  # the truth may lie +-200 m from the window centre
-        return failed(args, f"--window {args.window:g} m must exceed twice the paper's prior "
-                      f"error of +-{PAPER_MAX_OFFSET_M:g} m (the truth would fall outside the window)", 2)
+    try:  # write_dataset's own check, before the town is built
+        check_window(args.window, extent_m=(args.town_size, args.town_size), name="--window")
+    except ValueError as e:
+        return failed(args, str(e), 2)
     t0 = time.perf_counter()
     try:
         town = make_town(args.seed, size_m=args.town_size, style=args.style)

@@ -49,7 +49,7 @@ from .corrupt import LEVELS, CorruptionLevel, corrupt, for_context
 from .poses import OdometryNoise, odometry_rel_poses, sample_drive_pose, trajectory_back
 from .town import STYLES, Town, make_town
 
-__all__ = ["write_dataset", "SynthSummary", "NIGHT_PROB", "RAIN_PROB", "SENSORS", "MAX_SEED"]
+__all__ = ["write_dataset", "check_window", "SynthSummary", "NIGHT_PROB", "RAIN_PROB", "SENSORS", "MAX_SEED"]
 
 NIGHT_PROB = 0.2
 RAIN_PROB = 0.2
@@ -109,19 +109,23 @@ def _camera_hook():
     return simulate_cameras, write_camera_files
 
 
-def _check_window(window_m, town: Town, resolution: float) -> None:
-    """The search window every sample draws (``perturbed_window``): a whole number of pixels, wider than twice the
-    paper's position error (the truth lies up to that far from its centre) and no wider than the town."""
+def check_window(window_m, *, extent_m: tuple[float, float], resolution: float = 0.5, name: str = "window_m") -> None:
+    """Refuse a search window (:func:`~bevclassic.synth.search_window.perturbed_window`) that no sample can draw:
+    not a whole number of ``resolution`` pixels, no wider than twice the paper's position error (the truth lies
+    up to that far from its centre), or wider than the town's ``extent_m`` (x, y). ValueError naming the window
+    ``name`` (``bevclassic synth`` checks its ``--window`` with it before the town is built)."""
     if isinstance(window_m, bool) or not isinstance(window_m, (int, float, np.floating, np.integer)) or not (
             math.isfinite(window_m) and window_m > 0):
-        raise ValueError(f"window_m must be a positive number of metres, got {window_m!r:.40}")
-    EgoFrame.square(float(window_m), resolution)  # ValueError: not a whole number of pixels
+        raise ValueError(f"{name} must be a positive number of metres, got {window_m!r:.40}")
+    try:
+        EgoFrame.square(float(window_m), resolution)
+    except ValueError:
+        raise ValueError(f"{name} {window_m:g} m is not a whole number of the town's {resolution:g} m pixels") from None
     if window_m <= 2 * PAPER_MAX_OFFSET_M:
-        raise ValueError(f"window_m {window_m:g} m must be wider than twice the position error of +-"
+        raise ValueError(f"{name} {window_m:g} m must be wider than twice the position error of +-"
                          f"{PAPER_MAX_OFFSET_M:g} m (the truth would fall outside the window)")
-    x0, y0, x1, y1 = town.bounds
-    if window_m > min(x1 - x0, y1 - y0) + 1e-9:
-        raise ValueError(f"window_m {window_m:g} m is larger than the town ({x1 - x0:g} m x {y1 - y0:g} m)")
+    if window_m > min(extent_m) + 1e-9:
+        raise ValueError(f"{name} {window_m:g} m is larger than the town ({extent_m[0]:g} m x {extent_m[1]:g} m)")
 
 
 def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 1,
@@ -182,7 +186,9 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
     camera = _camera_hook() if "camera" in sensors else None
     out = Path(out)
     town = town if town is not None else make_town(seed, size_m=town_size_m, resolution=resolution, style=style)
-    _check_window(window_m, town, resolution)  # before anything is written: the first sample's window failed
+    x0, y0, x1, y1 = town.bounds
+    # before anything is written: the first sample's window failed
+    check_window(window_m, extent_m=(x1 - x0, y1 - y0), resolution=resolution)
     qframe = EgoFrame.square(query_m, resolution)
     odo = OdometryNoise()
     n_night = n_rain = 0
