@@ -126,3 +126,57 @@ def test_synth_cli_reports_the_library_window_check(tmp_path, capsys, args, said
     err = capsys.readouterr().err
     assert said in err and "Traceback" not in err
     assert not (tmp_path / "d").exists()
+
+
+# --- item 1: one refusal of a tag key given twice, shared by the OpenStreetMap and Lanelet2 readers ----------------
+def _lanelet2_xml(path, extra_tag=""):
+    """One lanelet between two 146 m lines; ``extra_tag`` goes into way 11 after its own subtype tag."""
+    nodes = "".join(f"  <node id='{i}' lat='{la}' lon='{lo}'/>\n" for i, la, lo in
+                    ((1, 49.0, 8.40), (2, 49.0, 8.402), (3, 49.00005, 8.40), (4, 49.00005, 8.402)))
+    ways = ("  <way id='10'>\n    <nd ref='1'/>\n    <nd ref='2'/>\n    <tag k='type' v='line_thin'/>\n"
+            "    <tag k='subtype' v='solid'/>\n  </way>\n"
+            "  <way id='11'>\n    <nd ref='3'/>\n    <nd ref='4'/>\n    <tag k='type' v='line_thin'/>\n"
+            f"    <tag k='subtype' v='dashed'/>\n{extra_tag}  </way>\n")
+    rel = ("  <relation id='100'>\n    <member type='way' ref='11' role='left'/>\n"
+           "    <member type='way' ref='10' role='right'/>\n    <tag k='type' v='lanelet'/>\n"
+           "    <tag k='subtype' v='road'/>\n  </relation>\n")
+    path.write_text("<?xml version='1.0'?>\n<osm version='0.6'>\n" + nodes + ways + rel + "</osm>\n")
+    return path
+
+
+@pytest.mark.parametrize("name", ["map.osm", "map.xml"])
+def test_a_lanelet2_tag_given_twice_names_its_line_whatever_the_file_is_called(tmp_path, name):
+    """A Lanelet2 map read as --format lanelet2 under another name (map.xml) had its second tag's line left out:
+    the line search was the OpenStreetMap reader's, which reads only .osm / .osm.gz / .osm.bz2 for lines."""
+    from bevclassic.errors import InputError
+    from bevclassic.vector.io import read_vector_map
+    from bevclassic.vector.lanelet2 import read_lanelet2
+
+    good = read_lanelet2(_lanelet2_xml(tmp_path / "good.osm"))
+    assert [f.dash_m for f in good.features if f.id == "way 11"] == [(3.0, 6.0)]
+    path = _lanelet2_xml(tmp_path / name, extra_tag="    <tag k='subtype' v='solid'/>\n")
+    with pytest.raises(InputError) as e:
+        read_vector_map(path, "lanelet2")
+    assert (e.value.line, e.value.key) == (18, "way 11.subtype")
+    assert "tag 'subtype' given twice ('dashed', 'solid'): an element has one value a key" in str(e.value)
+
+
+def test_the_openstreetmap_reader_refuses_a_tag_given_twice_in_the_same_words(tmp_path):
+    import bz2
+    import gzip
+
+    from bevclassic.errors import InputError
+    from bevclassic.vector.osm import read_osm
+
+    text = ("<?xml version='1.0'?>\n<osm version='0.6'>\n"
+            "  <node id='1' lat='60.17' lon='24.94' version='1'/>\n"
+            "  <node id='2' lat='60.17' lon='24.945' version='1'/>\n"
+            "  <way id='10' version='1'>\n    <nd ref='1'/>\n    <nd ref='2'/>\n"
+            "    <tag k='highway' v='footway'/>\n    <tag k='highway' v='primary'/>\n  </way>\n</osm>\n")
+    for name, data in (("a.osm", text.encode()), ("a.osm.gz", gzip.compress(text.encode())),
+                       ("a.osm.bz2", bz2.compress(text.encode()))):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(InputError) as e:
+            read_osm(tmp_path / name)
+        assert (e.value.file, e.value.line, e.value.key) == (str(tmp_path / name), 9, "way 10.highway"), name
+        assert "tag 'highway' given twice ('footway', 'primary'): an element has one value a key" in str(e.value)

@@ -36,7 +36,6 @@ relation, also without a word).
 """
 from __future__ import annotations
 
-import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -46,6 +45,7 @@ import numpy as np
 from ..errors import InputError
 from ..geodesy import Projection, projection_for
 from ._lines import centerline, orient_pair
+from ._osm_xml import check_unique_tags, given_twice, line_of
 from .model import VectorMap, make_area, make_line
 
 if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
@@ -89,7 +89,7 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         bad = int(np.flatnonzero(~(np.abs(lats_a) <= 90) | ~(np.abs(lons_a) <= 180))[0])
         field, v = ("lat", lats[bad]) if not abs(lats[bad]) <= 90 else ("lon", lons[bad])
         raise InputError(f"node {'latitude' if field == 'lat' else 'longitude'} out of range, got {v}", file=path,
-                         line=_line_of(path, "node", ids[bad]), key=f"node {ids[bad]}.{field}")
+                         line=line_of(path, "node", ids[bad]), key=f"node {ids[bad]}.{field}")
     if not isinstance(projection, Projection):
         # the zone from the nodes of what may be drawn: one stray node (JOSM's 0, 0; a node no way uses)
         # moved the map into another UTM zone, off Lanelet2's frame, its lengths scaled
@@ -108,7 +108,7 @@ def read_lanelet2(path: str | Path, *, projection: str | Projection = "auto") ->
         refs = ways[wid][1]
         missing = [r for r in refs if r not in node_xy]
         if missing:
-            raise InputError(f"node {missing[0]} does not exist", file=path, line=_line_of(path, "way", wid),
+            raise InputError(f"node {missing[0]} does not exist", file=path, line=line_of(path, "way", wid),
                              key=f"way {wid}")
         return np.array([node_xy[r] for r in refs], float).reshape(-1, 2)
 
@@ -229,18 +229,18 @@ def _read_elements(path: Path) -> tuple[_Nodes, _Ways, _Relations, int]:
                 raise InputError(f"a {el.tag} needs an id (the {el.tag}s of a Lanelet2 map are referred to by it)",
                                  file=path, key=el.tag)
             elif el.get("id") in held[el.tag]:
-                raise _given_twice(path, el.tag, el.get("id"))
+                raise given_twice(path, path, el.tag, el.get("id"), map_kind="a Lanelet2 map")
             elif el.tag == "node":
                 nid = el.get("id")
                 for field in ("id", "lat", "lon"):
                     v = el.get(field)
                     if v is None:
                         raise InputError(f"node needs id, lat and lon; {field} missing", file=path,
-                                         line=_line_of(path, "node", nid),
+                                         line=line_of(path, "node", nid),
                                          key=f"node {nid}.{field}" if nid else "node")
                     if field != "id" and not _is_float(v):  # "49,0034" (a decimal comma), "" or "abc"
                         raise InputError(f"{field} must be a number of degrees, got {v!r:.40}", file=path,
-                                         line=_line_of(path, "node", nid), key=f"node {nid}.{field}")
+                                         line=line_of(path, "node", nid), key=f"node {nid}.{field}")
                 held["node"].add(nid)
                 ids.append(nid)
                 lats.append(float(el.get("lat")))
@@ -263,23 +263,9 @@ def _tags(el, path: Path) -> dict:
     tag's line, as the OpenStreetMap reader does: a dict kept the last value without a word."""
     pairs = [(t.get("k"), t.get("v")) for t in el.findall("tag")]
     tags = dict(pairs)
-    if len(tags) == len(pairs):
-        return tags
-    from .osm import _second_tag_line
-
-    keys = [k for k, _ in pairs]
-    k = next(key for i, key in enumerate(keys) if key in keys[:i])
-    eid = el.get("id")
-    raise InputError(f"tag {k!r} given twice ({', '.join(repr(v) for key, v in pairs if key == k)}): an element has "
-                     f"one value a key, and readers differ on which one counts", file=path,
-                     line=_second_tag_line(path, el.tag, str(eid), k), key=f"{el.tag} {eid}.{k}")
-
-
-def _given_twice(path: Path, element: str, eid: str) -> InputError:
-    lines = _lines_of(path, element, eid)
-    return InputError(f"{element} {eid} is given twice (lines {' and '.join(map(str, lines[:2]))}): an id names "
-                      f"one element of a Lanelet2 map, which of the two was meant cannot be told", file=path,
-                      line=lines[1] if len(lines) > 1 else None, key=f"{element} {eid}")
+    if len(tags) < len(pairs):
+        check_unique_tags(pairs, el.tag, el.get("id"), path, path)
+    return tags
 
 
 def _mapped_nodes(relations: _Relations, ways: _Ways) -> set[str]:
@@ -300,28 +286,6 @@ def _is_float(v: str) -> bool:
     except ValueError:
         return False
     return True
-
-
-def _line_of(path: Path, element: str, eid: str | None) -> int | None:
-    """The 1-based line of ``<element ... id='eid'`` in the file, for an error's location (ElementTree
-    keeps no line numbers; read line by line on the error path only)."""
-    lines = _lines_of(path, element, eid, first=True)
-    return lines[0] if lines else None
-
-
-def _lines_of(path: Path, element: str, eid: str | None, *, first: bool = False) -> list[int]:
-    """The 1-based lines of every ``<element ... id='eid'`` in the file (only the first: ``first``)."""
-    if eid is None:
-        return []
-    pat = re.compile(rf"<{element}\s[^>]*?\bid\s*=\s*[\"']{re.escape(eid)}[\"']")
-    out = []
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for i, text in enumerate(f, 1):
-            if pat.search(text):
-                out.append(i)
-                if first:
-                    break
-    return out
 
 
 def _deleted(element) -> bool:

@@ -98,6 +98,7 @@ import numpy as np
 from .._io import byte_windows
 from ..errors import InputError
 from ..geodesy import Projection, projection_for
+from ._osm_xml import check_unique_tags, line_of, xml_lines, xml_opener
 from .model import LINE_WIDTH_M, VectorMap, make_area, make_area_from_geometry, make_line
 
 if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
@@ -151,7 +152,7 @@ def _scan_xml(path: Path, xml: Path) -> tuple[dict[str, set[int]], bool]:
     an exponent that is out of range (:data:`_EXPONENT_COORD`), naming ``path`` and the line (a ``.pbf`` stores
     whole numbers)."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
-    opener = _xml_opener(xml)
+    opener = xml_opener(xml)
     if opener is None:
         return out, False
     seen_way = late_node = False
@@ -216,38 +217,6 @@ def _readable_xml(path: Path):
         yield copy
 
 
-def _xml_opener(path: Path):
-    """How to open ``path`` as the bytes of its OSM XML: ``open``, ``gzip.open`` or ``bz2.open`` by its
-    ending, whatever its case; None for a ``.pbf`` (or another ending)."""
-    name = path.name.lower()
-    if name.endswith(".osm"):
-        return open
-    if name.endswith(".osm.gz"):
-        import gzip
-
-        return gzip.open
-    if name.endswith(".osm.bz2"):
-        import bz2
-
-        return bz2.open
-    return None
-
-
-def _xml_lines(path: Path):
-    """The text lines of an ``.osm`` XML, plain or compressed (1-based with ``enumerate(..., 1)``), on an error
-    path only; nothing for a ``.pbf``."""
-    import io
-
-    opener = _xml_opener(path)
-    if opener is None:
-        return
-    try:
-        with opener(path, "rb") as f:
-            yield from io.TextIOWrapper(f, encoding="utf-8", errors="replace")
-    except (OSError, EOFError):  # a compressed file cut short: the lines read so far were searched
-        return
-
-
 def _digit_then_e(text: bytes) -> bool:
     """Whether ``text`` holds a digit followed by ``e`` or ``E`` (a number with an exponent): the regex alone
     took 0.9 s per 100 MB of nodes beside libosmium's 4 s, this test 0.1 s."""
@@ -264,7 +233,7 @@ def _check_exponent(path: Path, xml: Path, field: str, text: str) -> None:
         return
     pat = re.compile(rf"\b{field}\s*=\s*[\"']{re.escape(text)}[\"']")
     line, eid = None, None
-    for number, row in enumerate(_xml_lines(xml), 1):  # the error path only
+    for number, row in enumerate(xml_lines(xml), 1):  # the error path only
         hit = pat.search(row)
         if hit:
             line = number
@@ -441,7 +410,7 @@ def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_
                 note("elements deleted in the editor (action=delete / visible=false)")
                 continue
             if len(tags) > 1 and kind is not None:
-                _check_unique_tags(tags, kind, oid, path, xml)
+                check_unique_tags([(t.k, t.v) for t in tags], kind, oid, path, xml)
             if o.is_node():
                 hw = tags.get("highway")
                 kinds = []
@@ -664,52 +633,7 @@ def _check_node_ranges(nodes, path: Path, xml: Path) -> None:
         lat, lon = loc.lat_without_check(), loc.lon_without_check()
         field, v = ("lat", lat) if not -90 <= lat <= 90 else ("lon", lon)
         raise InputError(f"node {'latitude' if field == 'lat' else 'longitude'} out of range, got {v:g}",
-                         file=path, line=_line_of(xml, "node", str(n.ref)), key=f"node {n.ref}.{field}")
-
-
-def _check_unique_tags(tags, kind: str, oid: int, path: Path, xml: Path) -> None:
-    """Refuse an element that gives one tag key twice (``highway=footway`` and ``highway=primary``): OSM's data
-    model has one value a key (the API refuses such an element), libosmium keeps both and a reader takes the first
-    it meets, so a hand-edited file's way read as whichever came first, without a word. Names the second tag's
-    line in an XML file."""
-    keys = [t.k for t in tags]
-    if len(set(keys)) == len(keys):
-        return
-    k = next(key for i, key in enumerate(keys) if key in keys[:i])
-    values = [t.v for t in tags if t.k == k]
-    raise InputError(f"tag {k!r} given twice ({', '.join(map(repr, values))}): an element has one value a key, "
-                     f"and readers differ on which one counts", file=path,
-                     line=_second_tag_line(xml, kind, str(oid), k), key=f"{kind} {oid}.{k}")
-
-
-def _second_tag_line(path: Path, element: str, eid: str, key: str) -> int | None:
-    """The 1-based line of the second ``<tag k='key'`` inside ``<element id='eid'>`` of an ``.osm`` XML (plain
-    or compressed; on an error path only), else None."""
-    start = re.compile(r"<" + element + r"\s[^>]*?\bid\s*=\s*[\"']" + re.escape(eid) + r"[\"']")
-    tag = re.compile(r"<tag\s[^>]*?\bk\s*=\s*[\"']" + re.escape(key) + r"[\"']")
-    inside, seen = False, 0
-    for i, text in enumerate(_xml_lines(path), 1):
-        if not inside:
-            m = start.search(text)
-            if m is None:
-                continue
-            inside, text = True, text[m.end():]
-        seen += len(tag.findall(text))
-        if seen >= 2:
-            return i
-        if f"</{element}>" in text:
-            return None
-    return None
-
-
-def _line_of(path: Path, element: str, eid: str) -> int | None:
-    """The 1-based line of ``<element ... id='eid'`` in an ``.osm`` XML, plain or compressed (read line by
-    line, on an error path only), else None."""
-    pat = re.compile(r"<" + element + r"\s[^>]*?\bid\s*=\s*[\"']" + re.escape(eid) + r"[\"']")
-    for i, text in enumerate(_xml_lines(path), 1):
-        if pat.search(text):
-            return i
-    return None
+                         file=path, line=line_of(xml, "node", str(n.ref)), key=f"node {n.ref}.{field}")
 
 
 _QUOTED = re.compile(r"'([^']*)'\s*$")
@@ -732,7 +656,7 @@ def _locate_xml_value(path: Path, message: str) -> tuple[int | None, str | None]
         pat = re.compile(r"<osm\b[^<>]*?\b(version)\s*=\s*[\"']" + re.escape(m.group(1)) + r"[\"']")
     else:
         pat = re.compile(r"(\w+)\s*=\s*[\"'][^\"'<>]*" + re.escape(m.group(1)) + r"[\"']")
-    for i, text in enumerate(_xml_lines(path), 1):
+    for i, text in enumerate(xml_lines(path), 1):
         hit = pat.search(text)
         if hit and version:
             return i, "osm.version"
