@@ -180,3 +180,117 @@ def test_the_openstreetmap_reader_refuses_a_tag_given_twice_in_the_same_words(tm
             read_osm(tmp_path / name)
         assert (e.value.file, e.value.line, e.value.key) == (str(tmp_path / name), 9, "way 10.highway"), name
         assert "tag 'highway' given twice ('footway', 'primary'): an element has one value a key" in str(e.value)
+
+
+# --- item 2: an OpenStreetMap node id given twice, whatever the order of the file ----------------------------------
+def _osm_xml(nodes, *, ways_first=False):
+    """An OSM XML of ``nodes`` ((id, lat, extra attributes), in file order; lon from the id) and one primary road
+    through nodes 1 and 2 (or -1 and -2 when the ids are negative)."""
+    ids = sorted({abs(i) for i, _, _ in nodes if abs(i) in (1, 2)})
+    sign = -1 if any(i < 0 for i, _, _ in nodes) else 1
+    body_nodes = "".join(f"  <node id='{i}' lat='{la}' lon='{24.94 + 0.005 * (abs(i) - 1)}' version='1'{a}/>\n"
+                         for i, la, a in nodes)
+    way = ("  <way id='10' version='1'>\n" + "".join(f"    <nd ref='{sign * i}'/>\n" for i in ids)
+           + "    <tag k='highway' v='primary'/>\n  </way>\n")
+    body = way + body_nodes if ways_first else body_nodes + way
+    return "<?xml version='1.0'?>\n<osm version='0.6'>\n" + body + "</osm>\n"
+
+
+@pytest.mark.parametrize("case, nodes, ways_first, twice, lines", [
+    ("unsorted", [(1, 60.17, ""), (2, 60.17, ""), (1, 60.18, "")], False, 1, (3, 5)),
+    ("sorted", [(1, 60.17, ""), (1, 60.18, ""), (2, 60.17, "")], False, 1, (3, 4)),
+    ("ways first", [(2, 60.17, ""), (1, 60.17, ""), (2, 60.19, "")], True, 2, (8, 10)),
+    ("JOSM's negative ids", [(-1, 60.17, ""), (-2, 60.17, ""), (-1, 60.18, "")], False, -1, (3, 5)),
+    ("three times", [(5, 60.1, ""), (1, 60.17, ""), (2, 60.17, ""), (5, 60.2, ""), (1, 60.18, ""), (5, 60.3, "")],
+     False, 1, (4, 7)),  # the smallest id given twice is named
+])
+def test_an_osm_node_id_given_twice_is_refused_however_the_file_is_ordered(tmp_path, case, nodes, ways_first, twice,
+                                                                           lines):
+    """It was read without a word in every order (one of the two places taken: a road of 284 m x 16 m from two
+    nodes 1.1 km apart), not only when the ids were sorted."""
+    import bz2
+
+    from bevclassic.errors import InputError
+    from bevclassic.vector.osm import read_osm
+
+    text = _osm_xml(nodes, ways_first=ways_first)
+    for name, data in (("m.osm", text.encode()), ("m.osm.bz2", bz2.compress(text.encode()))):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(InputError) as e:
+            read_osm(tmp_path / name)
+        assert (e.value.file, e.value.line, e.value.key) == (str(tmp_path / name), lines[1], f"node {twice}"), case
+        assert f"node {twice} is given twice (lines {lines[0]} and {lines[1]}): an id names one element" in \
+            str(e.value)
+
+
+def test_an_osm_node_id_given_twice_in_a_pbf(tmp_path):
+    osmium = pytest.importorskip("osmium")
+    from bevclassic.errors import InputError
+    from bevclassic.vector.osm import read_osm
+
+    for name, ids in (("unsorted.osm.pbf", [1, 2, 1]), ("sorted.osm.pbf", [1, 1, 2]), ("once.osm.pbf", [1, 2])):
+        w = osmium.SimpleWriter(str(tmp_path / name))
+        for k, i in enumerate(ids):
+            w.add_node(osmium.osm.mutable.Node(id=i, location=(24.94 + 0.005 * (i - 1), 60.17 + 0.01 * k), version=1))
+        w.add_way(osmium.osm.mutable.Way(id=10, nodes=[1, 2], tags={"highway": "primary"}, version=1))
+        w.close()
+    for name in ("unsorted.osm.pbf", "sorted.osm.pbf"):
+        with pytest.raises(InputError) as e:
+            read_osm(tmp_path / name)
+        assert (e.value.file, e.value.line, e.value.key) == (str(tmp_path / name), None, "node 1")
+        assert "node 1 is given twice: an id names one element of an OpenStreetMap file" in str(e.value)
+    assert len(read_osm(tmp_path / "once.osm.pbf").features) == 2  # the road and its centre line
+
+
+def test_an_unsorted_osm_file_reads_as_the_sorted_one_and_a_deleted_copy_is_a_copy(tmp_path, monkeypatch):
+    """The ids of an unsorted file given once each: the same map as the sorted file's, and a file whose ids ascend
+    is not read for its ids a second time. A copy the editor deleted (JOSM's action='delete', OSM's visible='false')
+    is a copy: libosmium took its location for the road (2.3 km round instead of 0.6 km)."""
+    from bevclassic.errors import InputError
+    from bevclassic.vector import osm
+
+    def summary(m):
+        return sorted((f.id, f.cls, round(f.geometry.area, 6), round(f.geometry.length, 6)) for f in m.features)
+
+    sorted_map = summary(osm.read_osm(_write(tmp_path / "s.osm", _osm_xml([(1, 60.17, ""), (2, 60.17, "")]))))
+    assert summary(osm.read_osm(_write(tmp_path / "u.osm", _osm_xml([(2, 60.17, ""), (1, 60.17, "")])))) == sorted_map
+    passes = []
+    real = osm._check_node_ids_once
+    monkeypatch.setattr(osm, "_check_node_ids_once", lambda *a: passes.append(a[1].name) or real(*a))
+    osm.read_osm(tmp_path / "s.osm")
+    osm.read_osm(tmp_path / "u.osm")
+    assert passes == ["u.osm"]
+    for mark in (" action='delete'", " visible='false'"):
+        path = _write(tmp_path / "d.osm", _osm_xml([(1, 60.18, mark), (2, 60.17, ""), (1, 60.17, "")]))
+        with pytest.raises(InputError, match=r"node 1 is given twice \(lines 3 and 5\)"):
+            osm.read_osm(path)
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("chunk", [97, 256, 1000, 1 << 22])
+def test_the_xml_scan_reads_each_node_id_once_across_its_windows(tmp_path, chunk):
+    """The scan reads the node ids window by window (windows that overlap by ``overlap`` bytes): an id in the
+    overlap is not read twice (a sorted file stays sorted), and one cut by a window's edge is read in the next (a
+    repeat at the edge is found)."""
+    from bevclassic._io import byte_windows
+    from bevclassic.vector.osm import _IdOrder
+
+    def ascending(ids, extra=lambda i: ""):
+        path = tmp_path / "n.osm"
+        path.write_text("<osm version='0.6'>\n" + "".join(
+            f"  <node id='{i}' lat='60.{k:05d}' lon='24.9' version='1'{extra(k)}/>\n" for k, i in enumerate(ids))
+            + "</osm>\n")
+        order = _IdOrder()
+        for text in byte_windows(path, chunk=chunk, overlap=200, opener=open):
+            order.window(text, 200)
+        return order.ascending
+
+    ids = list(range(-3, 400, 2))
+    assert ascending(ids) and ascending(ids, extra=lambda k: " user='" + "x" * (k % 90) + "'")
+    for k in (1, 57, 150, len(ids) - 1):  # a repeat of the id before, anywhere (at some window's edge)
+        assert not ascending(ids[:k] + [ids[k - 1]] + ids[k:]), k
+        assert not ascending(ids[:k - 1] + [ids[k], ids[k - 1]] + ids[k + 1:]), k

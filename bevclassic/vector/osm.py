@@ -84,6 +84,11 @@ files; ``dense_file_array,PATH`` keeps them on disk), never as Python objects; P
 holds only the coordinates of the ways and areas that are drawn, as numpy arrays. An XML whose ways come
 before their nodes (Overpass' ``out; >; out skel``) is read with one more pass, of its nodes alone, into the
 same index first: libosmium locates a way's nodes only from those read before it.
+
+A node id given twice is refused (libosmium takes one of the locations: a road moved without a word), whatever the
+order of the file. A file whose node ids ascend gives none twice: an XML's are read by the scan that finds its
+deletions, a ``.pbf`` says so in its header (``Sort.Type_then_ID``). Any other file is read once more first, its
+node ids alone (8 bytes a node, sorted in place, freed before the location index is made).
 """
 from __future__ import annotations
 
@@ -98,7 +103,7 @@ import numpy as np
 from .._io import byte_windows
 from ..errors import InputError
 from ..geodesy import Projection, projection_for
-from ._osm_xml import check_unique_tags, line_of, xml_lines, xml_opener
+from ._osm_xml import check_unique_tags, given_twice, line_of, xml_lines, xml_opener
 from .model import LINE_WIDTH_M, VectorMap, make_area, make_area_from_geometry, make_line
 
 if TYPE_CHECKING:  # shapely loads in the functions that use it, not with the package
@@ -136,6 +141,7 @@ _FEET_RE = re.compile(r"""^\s*(\d+(?:\.\d+)?)\s*(?:'|ft|feet|foot)\s*(?:(\d+(?:\
 _FOOT_M = 0.3048
 _DELETE_TAG = re.compile(rb"<(node|way|relation)\s[^>]*?\baction\s*=\s*[\"']delete[\"'][^>]*>")
 _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
+_NODE_ID = re.compile(rb"<node\s[^>]*?\bid\s*=\s*[\"'](-?\d+)[\"']")
 
 
 #: a node coordinate written with an exponent (lat='1e999'), which libosmium parses itself: one that overflows
@@ -143,19 +149,21 @@ _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
 _EXPONENT_COORD = re.compile(rb"\b(lat|lon)\s*=\s*[\"']([-+.\d]*[eE][-+]?\d*)[\"']")
 
 
-def _scan_xml(path: Path, xml: Path) -> tuple[dict[str, set[int]], bool]:
-    """(the ids of the elements an editor marked deleted, whether a node comes after a way) of an ``.osm`` XML,
-    plain or compressed. JOSM saves a deletion not yet uploaded as ``action='delete'``, the element still in the
-    file with its nodes and tags; libosmium does not read that attribute. Overpass' ``out; >; out skel`` writes
-    the ways before their nodes (:func:`_node_after_way`). Streams the file ``xml`` (``path`` or its decompressed
-    copy, :func:`_readable_xml`); a ``.pbf`` holds no such marks. The same pass refuses a coordinate written with
-    an exponent that is out of range (:data:`_EXPONENT_COORD`), naming ``path`` and the line (a ``.pbf`` stores
-    whole numbers)."""
+def _scan_xml(path: Path, xml: Path) -> tuple[dict[str, set[int]], bool, bool | None]:
+    """(the ids of the elements an editor marked deleted, whether a node comes after a way, whether the node ids
+    ascend) of an ``.osm`` XML, plain or compressed. JOSM saves a deletion not yet uploaded as ``action='delete'``,
+    the element still in the file with its nodes and tags; libosmium does not read that attribute. Overpass'
+    ``out; >; out skel`` writes the ways before their nodes (:func:`_node_after_way`). A file whose node ids ascend
+    gives none twice (:func:`_check_node_ids_once` reads the others). Streams the file ``xml`` (``path`` or its
+    decompressed copy, :func:`_readable_xml`); a ``.pbf`` holds no such marks (None: its order is not scanned).
+    The same pass refuses a coordinate written with an exponent that is out of range (:data:`_EXPONENT_COORD`),
+    naming ``path`` and the line (a ``.pbf`` stores whole numbers)."""
     out: dict[str, set[int]] = {"node": set(), "way": set(), "relation": set()}
     opener = xml_opener(xml)
     if opener is None:
-        return out, False
+        return out, False, None
     seen_way = late_node = False
+    order = _IdOrder()
     try:
         # a tag cut by a window's edge is found whole in the next (the windows overlap by 4 KiB); one
         # found twice is one id
@@ -168,12 +176,59 @@ def _scan_xml(path: Path, xml: Path) -> tuple[dict[str, set[int]], bool]:
                 _check_exponent(path, xml, m.group(1).decode(), m.group(2).decode())
             if not late_node:
                 seen_way, late_node = _node_after_way(text, seen_way)
+            order.window(text, 4096)
     except (OSError, EOFError, ValueError) as e:
         if opener is open or isinstance(e, InputError):
             raise
         # a compressed file cut short or not compressed at all: libosmium's own message names it (zlib
         # even reads plain XML behind a .gz name, which Python's gzip refuses)
-    return out, late_node
+        return out, late_node, False
+    return out, late_node, order.ascending
+
+
+class _IdOrder:
+    """Whether the node ids of the successive windows of :func:`byte_windows` ascend (each window begins with the
+    last ``overlap`` bytes of the one before: a node found again there is the one read before). Each window's ids
+    are read by one regex and one numpy conversion, ~0.3 s per million nodes; none once one does not ascend."""
+
+    def __init__(self):
+        self.ascending = True
+        self.top = None            # the last id read
+        self.end = 0               # the file offset of the last window's end
+        self.length = 0            # the last window's length
+        self.last_start = -1       # the file offset of the last id's node tag
+
+    def window(self, text: bytes, overlap: int) -> None:
+        offset = self.end - min(overlap, self.length)
+        self.end, self.length = offset + len(text), len(text)
+        if not self.ascending:
+            return
+        start = max(self.last_start - offset + 1, 0)  # the node tags before it were read in the window before
+        found = _NODE_ID.findall(text, start)
+        if not found:
+            return
+        ids = np.array(found).astype(np.int64)
+        self.ascending = bool((ids[1:] > ids[:-1]).all() and (self.top is None or ids[0] > self.top))
+        last = len(text)
+        while True:  # the last whole node tag (one cut by the window's edge is read whole in the next)
+            last = text.rfind(b"<node", start, last)
+            if _NODE_ID.match(text, last):
+                break
+        self.top, self.last_start = int(ids[-1]), offset + last
+
+
+def _sorted_pbf(osmium, pbf: Path) -> bool:
+    """Whether a ``.pbf`` says it is sorted by type, then id (``Sort.Type_then_ID``, which osmium's writers set
+    for a sorted extract: Geofabrik's), and holds one version of each object (a history file holds many)."""
+    try:
+        reader = osmium.io.Reader(_osmium_file(osmium, pbf), osmium.osm.NOTHING)
+    except RuntimeError:  # libosmium's message comes from the elements' pass
+        return False
+    try:
+        header = reader.header()
+        return header.get("sorting", "") == "Type_then_ID" and not header.has_multiple_object_versions
+    finally:
+        reader.close()
 
 
 def _node_after_way(text: bytes, seen_way: bool) -> tuple[bool, bool]:
@@ -377,6 +432,28 @@ class _Collected:
         self.special: dict[int, tuple[tuple[str, ...], dict]] = {}  # node id -> (kinds, tags)
 
 
+def _check_node_ids_once(osmium, path: Path, xml: Path) -> None:
+    """Refuse a node id given twice in ``xml`` (the file of ``path``), whose ids do not ascend (JOSM's negative
+    ids, a hand-made file): libosmium keeps one of the locations, and a road moved by kilometres without a word.
+    One more pass of the nodes alone, holding their ids (8 bytes a node, sorted in place), never a set of them. A
+    copy deleted in the editor (``action='delete'``, ``visible='false'``) counts: libosmium takes its location as
+    it takes any other. InputError naming the smallest such id, and both its lines in an XML file."""
+    import array
+
+    ids = array.array("q")
+
+    class _Ids:
+        def node(self, n):
+            ids.append(n.id)
+
+    osmium.apply(osmium.io.Reader(_osmium_file(osmium, xml), osmium.osm.NODE), _Ids())
+    a = np.frombuffer(ids, np.int64)  # the array's own memory
+    a.sort()
+    twice = a[1:][a[1:] == a[:-1]]
+    if len(twice):
+        raise given_twice(path, xml, "node", str(int(twice[0])), map_kind="an OpenStreetMap file")
+
+
 def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_lines: bool,
              node_index: str) -> _Collected:
     """One pass of pyosmium over the file ``xml`` (``path`` or its decompressed copy): each element sorted by
@@ -389,8 +466,11 @@ def _collect(path: Path, xml: Path, note, notes: dict[str, int], *, signal_stop_
     roads, walks, crossings_w, areas, special = osm.roads, osm.walks, osm.crossings, osm.areas, osm.special
     wkb = osmium.geom.WKBFactory()
     keys = ("highway", "amenity", "parking", "footway", "crossing", "sidewalk", "area")
-    gone, nodes_late = _scan_xml(path, xml)
+    gone, nodes_late, ascending = _scan_xml(path, xml)
     try:
+        if not (ascending or (ascending is None and _sorted_pbf(osmium, xml))):
+            # before the location index is made: the ids' pass holds less than the index, and frees it
+            _check_node_ids_once(osmium, path, xml)
         locations = osmium.index.create_map(node_index)
         if nodes_late:
             # libosmium locates a way's nodes only from the nodes read before it: a first pass of the nodes
