@@ -294,3 +294,26 @@ def test_the_xml_scan_reads_each_node_id_once_across_its_windows(tmp_path, chunk
     for k in (1, 57, 150, len(ids) - 1):  # a repeat of the id before, anywhere (at some window's edge)
         assert not ascending(ids[:k] + [ids[k - 1]] + ids[k:]), k
         assert not ascending(ids[:k - 1] + [ids[k], ids[k - 1]] + ids[k + 1:]), k
+
+
+# --- item 6: write_dataset's integers and window are the project's number checks -----------------------------------
+def test_write_dataset_takes_numpy_integers_and_records_them_as_numbers(tmp_path):
+    """samples and frames computed with numpy were refused ("must be a positive integer, got np.int64(1)"); a numpy
+    seed was taken, and synth.json recorded it as the string "2"."""
+    from bevclassic.synth import write_dataset
+    from bevclassic.synth.town import make_town
+
+    town = make_town(2, size_m=600.0)
+    write_dataset(tmp_path / "d", seed=np.uint64(2), samples=np.int64(2), frames=np.int32(2), town=town,
+                  window_m=np.float32(500.0))
+    rec = json.loads((tmp_path / "d" / "synth.json").read_text())
+    assert (rec["seed"], rec["samples"], rec["frames"]) == (2, 2, 2)
+    lines = (tmp_path / "d" / "samples.jsonl").read_text().splitlines()
+    assert [json.loads(x)["id"] for x in lines] == ["synth2_00000", "synth2_00001"]
+    for kw, said in ((dict(samples=True), "samples must be a positive integer, got True"),
+                     (dict(frames=np.float64(2.0)), "frames must be a positive integer"),
+                     (dict(window_m=True), "window_m must be a positive number of metres, got True"),
+                     (dict(window_m="500"), "window_m must be a positive number of metres, got '500'")):
+        with pytest.raises(ValueError, match=__import__("re").escape(said)):
+            write_dataset(tmp_path / "e", **{"seed": 2, "samples": 1, "town": town, **kw})
+        assert not (tmp_path / "e").exists()

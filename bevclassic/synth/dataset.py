@@ -32,13 +32,13 @@ dataset can be regenerated exactly.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
+from .._checks import is_finite_number
 from .._io import atomic_write_text
 from ..dataset import DatasetWriter, HistoryFrame, Sample
 from ..errors import MissingExtraError
@@ -109,13 +109,17 @@ def _camera_hook():
     return simulate_cameras, write_camera_files
 
 
+def _is_whole(v) -> bool:
+    """An integer, numpy's too (a seed or count computed with numpy); a bool is none."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
 def check_window(window_m, *, extent_m: tuple[float, float], resolution: float = 0.5, name: str = "window_m") -> None:
     """Refuse a search window (:func:`~bevclassic.synth.search_window.perturbed_window`) that no sample can draw:
     not a whole number of ``resolution`` pixels, no wider than twice the paper's position error (the truth lies
     up to that far from its centre), or wider than the town's ``extent_m`` (x, y). ValueError naming the window
     ``name`` (``bevclassic synth`` checks its ``--window`` with it before the town is built)."""
-    if isinstance(window_m, bool) or not isinstance(window_m, (int, float, np.floating, np.integer)) or not (
-            math.isfinite(window_m) and window_m > 0):
+    if not is_finite_number(window_m, positive=True):
         raise ValueError(f"{name} must be a positive number of metres, got {window_m!r:.40}")
     try:
         EgoFrame.square(float(window_m), resolution)
@@ -167,12 +171,14 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
     -------
     SynthSummary
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+    if not _is_whole(seed) or not 0 <= seed <= MAX_SEED:
         raise ValueError(f"seed must be an integer in 0..{MAX_SEED} (2**64 - 1), got {seed!r:.40}")
-    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+    if not _is_whole(samples) or samples < 1:
         raise ValueError(f"samples must be a positive integer, got {samples!r}")
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+    if not _is_whole(frames) or frames < 1:
         raise ValueError(f"frames must be a positive integer, got {frames!r}")
+    # numpy's integers as the Python ints they are: synth.json wrote np.int64(7) as the string "7"
+    seed, samples, frames = int(seed), int(samples), int(frames)
     lv = level if isinstance(level, CorruptionLevel) else LEVELS.get(level)
     if lv is None:
         raise ValueError(f"unknown level {level!r}; choose one of {sorted(LEVELS)}")
@@ -189,6 +195,7 @@ def write_dataset(out, *, seed: int, samples: int, level="noisy", frames: int = 
     x0, y0, x1, y1 = town.bounds
     # before anything is written: the first sample's window failed
     check_window(window_m, extent_m=(x1 - x0, y1 - y0), resolution=resolution)
+    window_m = window_m.item() if isinstance(window_m, np.generic) else window_m  # (np.float32: no JSON)
     qframe = EgoFrame.square(query_m, resolution)
     odo = OdometryNoise()
     n_night = n_rain = 0

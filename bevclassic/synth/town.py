@@ -44,8 +44,8 @@ on top of a smooth terrain of +-0.5 m), ``obstacle_height`` (buildings 5-20 m:
 a front row set back 1-6 m behind the sidewalk, a second row and larger halls in
 the block interiors, with a density that varies smoothly over the town so parks and
 open lots remain; parked cars 1.4-1.9 m along ~50 % of minor kerbs and in ~60 % of
-carpark stalls; poles 5-9 m every 25-40 m along sidewalks) and ``paint`` (every painted marking, including carpark stall lines,
-which are paint but no class).
+carpark stalls; poles 5-9 m every 25-40 m along sidewalks) and ``paint`` (every painted marking, including
+carpark stall lines, which are paint but no class).
 
 Everything is a pure function of the seed: the same seed gives byte-identical
 rasters. A 1000 m town at 0.5 m/px takes about 0.6-0.9 s of one CPU core. Very small
