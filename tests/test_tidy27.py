@@ -317,3 +317,28 @@ def test_write_dataset_takes_numpy_integers_and_records_them_as_numbers(tmp_path
         with pytest.raises(ValueError, match=__import__("re").escape(said)):
             write_dataset(tmp_path / "e", **{"seed": 2, "samples": 1, "town": town, **kw})
         assert not (tmp_path / "e").exists()
+
+
+def test_a_pbf_is_read_for_its_node_ids_unless_it_says_it_is_sorted(tmp_path, monkeypatch):
+    """A .pbf is not scanned: its header's Sort.Type_then_ID (osmium's sorted extracts) stands for ascending ids,
+    unless it is a history file (many versions of one id)."""
+    osmium = pytest.importorskip("osmium")
+    from bevclassic.vector import osm
+
+    def write(name, sorting):
+        h = osmium.io.Header()
+        if sorting:
+            h.set("sorting", "Type_then_ID")
+        with osmium.SimpleWriter(str(tmp_path / name), header=h) as w:
+            for i in (1, 2):
+                w.add_node(osmium.osm.mutable.Node(id=i, location=(24.94 + 0.005 * (i - 1), 60.17), version=1))
+            w.add_way(osmium.osm.mutable.Way(id=10, nodes=[1, 2], tags={"highway": "primary"}, version=1))
+        return tmp_path / name
+
+    passes = []
+    real = osm._check_node_ids_once
+    monkeypatch.setattr(osm, "_check_node_ids_once", lambda *a: passes.append(a[1].name) or real(*a))
+    for name, sorting in (("s.osm.pbf", True), ("u.osm.pbf", False),
+                          ("h.osh.pbf", True)):  # .osh: a history file, whatever its header says
+        assert len(osm.read_osm(write(name, sorting)).features) == 2
+    assert passes == ["u.osm.pbf", "h.osh.pbf"]
