@@ -512,3 +512,16 @@ main(["plugins"])
     lines = out.stdout.splitlines()
     i = next(k for k, line in enumerate(lines) if "needs-model" in line)
     assert "cannot be built without options" in lines[i + 1] and "model_path" in lines[i + 1], out.stdout
+
+
+def test_the_descriptors_retriever_s_config_checks_its_channels_when_it_is_made():
+    """tidy27 (found and left): an unknown channel failed only when the stage was built."""
+    from bevclassic.errors import ConfigError
+    from bevclassic.retrieval.descriptors import DescriptorRetriever
+
+    for bad, words in (({"drivable": 1.0}, "drivable"), ({"drivable_area": -1.0}, "drivable_area"),
+                       ({"drivable_area": 0.0}, "channels")):
+        with pytest.raises(ConfigError, match=words):
+            DescriptorRetriever.Config(channels=bad)
+    with pytest.raises(ConfigError, match="stride_m"):
+        DescriptorRetriever.Config(stride_m=1.3)

@@ -29,6 +29,7 @@ from typing import Literal
 import numpy as np
 
 from ..config import check_options, option
+from ..errors import ConfigError
 from ..grid import SearchGrid
 from ..raster import BEVRaster, MapRaster
 from ..registry import register
@@ -149,7 +150,10 @@ class DescriptorRetriever:
             check_options(self, "retriever[descriptors]")  # the option() ranges also for Config(...) built directly
             step = self.stride_m / self.resolution
             if abs(step - round(step)) > 1e-6:
-                raise ValueError(f"stride_m {self.stride_m} must be a multiple of resolution {self.resolution}")
+                raise ConfigError(f"retriever[descriptors].stride_m: {self.stride_m} must be a multiple of "
+                                  f"resolution {self.resolution}")
+            # as the pyramid's and the correlation retriever's: a bad channel failed only when the stage was built
+            F.parse_channels(self.channels, where="retriever[descriptors].channels")
 
     def __init__(self, config: "DescriptorRetriever.Config | None" = None):
         self.config = config or self.Config()
