@@ -525,3 +525,28 @@ def test_the_descriptors_retriever_s_config_checks_its_channels_when_it_is_made(
             DescriptorRetriever.Config(channels=bad)
     with pytest.raises(ConfigError, match="stride_m"):
         DescriptorRetriever.Config(stride_m=1.3)
+
+
+@pytest.mark.parametrize("quote", ["'", '"'])
+def test_an_osm_file_with_an_editor_s_negative_ids_is_refused_naming_the_line(tmp_path, quote):
+    """probe27 (found and left): JOSM's new elements (negative ids) were dropped without a word ("outside the
+    extract"), or the file refused with libosmium's "Way IDs out of order"."""
+    from bevclassic.errors import InputError
+    from bevclassic.vector.osm import read_osm
+
+    q = quote
+    text = (f"<?xml version='1.0' encoding='UTF-8'?>\n<osm version='0.6' generator='JOSM'>\n"
+            f"  <node id={q}1{q} version='1' lat='60.17' lon='24.94' />\n"
+            f"  <node id={q}2{q} version='1' lat='60.17' lon='24.945' />\n"
+            f"  <node id={q}-1{q} action='modify' visible='true' lat='60.171' lon='24.94' />\n"
+            f"  <node id={q}-2{q} action='modify' visible='true' lat='60.171' lon='24.945' />\n"
+            f"  <way id={q}3{q} version='1'><nd ref='1' /><nd ref='2' /><tag k='highway' v='primary' /></way>\n"
+            f"  <way id={q}-3{q} action='modify'><nd ref='-1' /><nd ref='-2' /><tag k='highway' v='primary' /></way>\n"
+            "</osm>\n")
+    f = tmp_path / "edited.osm"
+    f.write_text(text, encoding="utf-8")
+    with pytest.raises(InputError, match="negative id") as e:
+        read_osm(f)
+    assert e.value.line == 5 and e.value.key == "node -1"
+    f.write_text(text.replace("-1", "11").replace("-2", "12").replace("-3", "13"), encoding="utf-8")
+    assert len(read_osm(f).features) > 0  # the same file with the ids given positive is read

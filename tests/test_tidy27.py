@@ -200,7 +200,7 @@ def _osm_xml(nodes, *, ways_first=False):
     ("unsorted", [(1, 60.17, ""), (2, 60.17, ""), (1, 60.18, "")], False, 1, (3, 5)),
     ("sorted", [(1, 60.17, ""), (1, 60.18, ""), (2, 60.17, "")], False, 1, (3, 4)),
     ("ways first", [(2, 60.17, ""), (1, 60.17, ""), (2, 60.19, "")], True, 2, (8, 10)),
-    ("JOSM's negative ids", [(-1, 60.17, ""), (-2, 60.17, ""), (-1, 60.18, "")], False, -1, (3, 5)),
+    # (JOSM's negative ids are refused as such before: test_session27's negative-id test)
     ("three times", [(5, 60.1, ""), (1, 60.17, ""), (2, 60.17, ""), (5, 60.2, ""), (1, 60.18, ""), (5, 60.3, "")],
      False, 1, (4, 7)),  # the smallest id given twice is named
 ])

@@ -142,6 +142,9 @@ _FOOT_M = 0.3048
 _DELETE_TAG = re.compile(rb"<(node|way|relation)\s[^>]*?\baction\s*=\s*[\"']delete[\"'][^>]*>")
 _ID_ATTR = re.compile(rb"\sid\s*=\s*[\"'](-?\d+)[\"']")
 _NODE_ID = re.compile(rb"<node\s[^>]*?\bid\s*=\s*[\"'](-?\d+)[\"']")
+#: a negative element id: JOSM's new elements, not yet uploaded (``<node id='-1' action='modify'``)
+_NEGATIVE_ID = re.compile(rb"<(node|way|relation)\s[^>]*?\bid\s*=\s*[\"'](-\d+)[\"']")
+_NEGATIVE_ID_ATTR = re.compile(rb"\bid\s*=\s*[\"']-")
 
 
 #: a node coordinate written with an exponent (lat='1e999'), which libosmium parses itself: one that overflows
@@ -174,6 +177,11 @@ def _scan_xml(path: Path, xml: Path) -> tuple[dict[str, set[int]], bool, bool | 
                     out[m.group(1).decode()].add(int(i.group(1)))
             for m in (_EXPONENT_COORD.finditer(text) if _digit_then_e(text) else ()):
                 _check_exponent(path, xml, m.group(1).decode(), m.group(2).decode())
+            # (the literal tests first: the regex over every window cost half as much again as the whole scan)
+            if (b"id='-" in text or b'id="-' in text or b"id =" in text) and _NEGATIVE_ID_ATTR.search(text):
+                neg = _NEGATIVE_ID.search(text)
+                if neg:
+                    _refuse_negative_id(path, xml, neg.group(1).decode(), neg.group(2).decode())
             if not late_node:
                 seen_way, late_node = _node_after_way(text, seen_way)
             order.window(text, 4096)
@@ -184,6 +192,15 @@ def _scan_xml(path: Path, xml: Path) -> tuple[dict[str, set[int]], bool, bool | 
         # even reads plain XML behind a .gz name, which Python's gzip refuses)
         return out, late_node, False
     return out, late_node, order.ascending
+
+
+def _refuse_negative_id(path: Path, xml: Path, element: str, eid: str) -> None:
+    """A negative id is an element an editor made and never uploaded (JOSM saves them so). libosmium stores the
+    locations of positive node ids only: such a road was dropped (its nodes "outside the extract"), or the file
+    refused with "Way IDs out of order"; an InputError naming the file, the line and the element instead."""
+    raise InputError(f"{element} {eid}: a negative id (an element an editor such as JOSM made and has not "
+                     f"uploaded) cannot be read: upload the edits, or give the new elements positive ids "
+                     f"(e.g. osmium renumber)", file=path, line=line_of(xml, element, eid), key=f"{element} {eid}")
 
 
 class _IdOrder:
