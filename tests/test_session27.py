@@ -277,22 +277,28 @@ def test_the_same_channels_in_another_order_are_another_index_not_one_refused(tm
     assert first.metrics and second.metrics
 
 
-def test_localize_says_why_a_cameras_only_sample_is_unrated(tmp_path):
-    """review27 F10: the line said UNRATED under auto, and the note that says why was missing."""
+def _cameras_only_dataset(folder) -> str:
+    """A one-sample synthetic dataset whose sample carries its cameras alone (``auto`` reads them); its id."""
     import json
-    import subprocess
-    import sys
 
     from bevclassic.synth import write_dataset
 
-    write_dataset(tmp_path / "d", seed=8, samples=1, level="noisy", sensors=("camera",), town_size_m=500.0,
-                  window_m=500.0)
-    path = tmp_path / "d" / "samples.jsonl"
+    write_dataset(folder, seed=8, samples=1, level="noisy", sensors=("camera",), town_size_m=500.0, window_m=500.0)
+    path = folder / "samples.jsonl"
     lines = [json.loads(x) for x in path.read_text("utf-8").splitlines()]
-    for x in lines:  # a cameras-only sample
+    for x in lines:
         x.pop("query", None), x.pop("query_valid", None), x.pop("history", None)
     path.write_text("".join(json.dumps(x) + "\n" for x in lines), encoding="utf-8")
-    run = subprocess.run([sys.executable, "-m", "bevclassic", "localize", str(tmp_path / "d"), "--id", lines[0]["id"],
+    return lines[0]["id"]
+
+
+def test_localize_says_why_a_cameras_only_sample_is_unrated(tmp_path):
+    """review27 F10: the line said UNRATED under auto, and the note that says why was missing."""
+    import subprocess
+    import sys
+
+    sid = _cameras_only_dataset(tmp_path / "d")
+    run = subprocess.run([sys.executable, "-m", "bevclassic", "localize", str(tmp_path / "d"), "--id", sid,
                           "--out", str(tmp_path / "b"), "-q"], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "UNRATED" in run.stdout
@@ -357,15 +363,8 @@ def test_eval_says_how_many_samples_a_table_was_never_fitted_on(tmp_path):
     import json
 
     import bevclassic as bc
-    from bevclassic.synth import write_dataset
 
-    write_dataset(tmp_path / "d", seed=8, samples=1, level="noisy", sensors=("camera",), town_size_m=500.0,
-                  window_m=500.0)
-    path = tmp_path / "d" / "samples.jsonl"
-    lines = [json.loads(x) for x in path.read_text("utf-8").splitlines()]
-    for x in lines:
-        x.pop("query", None), x.pop("query_valid", None), x.pop("history", None)
-    path.write_text("".join(json.dumps(x) + "\n" for x in lines), encoding="utf-8")
+    _cameras_only_dataset(tmp_path / "d")
     run = bc.evaluate(tmp_path / "d", tmp_path / "r")
     note = json.loads((tmp_path / "r" / "metrics.json").read_text("utf-8"))["p_2m_uncalibrated"]
     assert note.startswith("1 of 1 sample") and "camera BEVs" in note, note
