@@ -549,3 +549,28 @@ def test_an_osm_file_with_an_editor_s_negative_ids_is_refused_naming_the_line(tm
     assert e.value.line == 5 and e.value.key == "node -1"
     f.write_text(text.replace("-1", "11").replace("-2", "12").replace("-3", "13"), encoding="utf-8")
     assert len(read_osm(f).features) > 0  # the same file with the ids given positive is read
+
+
+def test_synth_overwrite_removes_the_replaced_dataset_s_files_only(tmp_path):
+    """probe27 (found and left): `synth --out d --overwrite` with fewer samples kept the old ones' query PNGs."""
+    import os
+
+    from bevclassic.dataset import Dataset
+    from bevclassic.synth import write_dataset
+
+    d = tmp_path / "d"
+    write_dataset(d, seed=7, samples=6, level="noisy", frames=2)
+    mine = d / "queries" / "notes.txt"  # a file the old samples did not name: not the writer's to remove
+    mine.write_text("mine", encoding="utf-8")
+    outside = tmp_path / "source.png"
+    outside.write_bytes(b"x")
+    old = Dataset(d).samples[5].query  # named by the old samples, a link into the source data
+    (d / old).unlink()
+    os.symlink(outside, d / old)
+    write_dataset(d, seed=1, samples=2, level="noisy", overwrite=True)
+    ds = Dataset(d)
+    named = {s.query for s in ds} | {s.query_valid for s in ds if s.query_valid} | {s.map for s in ds}
+    left = {str(p.relative_to(d)) for p in (d / "queries").iterdir()} | {str(p.relative_to(d))
+                                                                           for p in (d / "maps").iterdir()}
+    assert left - named == {"queries/notes.txt", old, "maps/town.json"}
+    assert outside.exists() and mine.read_text("utf-8") == "mine"

@@ -28,6 +28,54 @@ def inner_file_name(name: str, what: str) -> str:
     return name
 
 
+def _sample_files(d: Mapping) -> list[str]:
+    """The relative paths of the files a sample's JSON line names: its map (and the map's sidecar), query
+    rasters, history frames and sensor files."""
+    out = []
+
+    def add(v) -> None:
+        if isinstance(v, str) and v:
+            out.append(v)
+
+    add(d.get("map"))
+    if isinstance(d.get("map"), str) and d["map"].endswith(".png"):
+        add(d["map"][:-4] + ".json")
+    add(d.get("query"))
+    add(d.get("query_valid"))
+    for h in d.get("history") or ():
+        if isinstance(h, Mapping):
+            add(h.get("query"))
+            add(h.get("query_valid"))
+    sensors = d.get("sensors")
+    if isinstance(sensors, Mapping):
+        add(sensors.get("lidar"))
+        for c in sensors.get("cameras") or ():
+            if isinstance(c, Mapping):
+                add(c.get("image"))
+        for h in sensors.get("lidar_history") or ():
+            if isinstance(h, Mapping):
+                add(h.get("lidar"))
+    return out
+
+
+def _named_files(root: Path) -> set[str]:
+    """The files the dataset in ``root`` names (its samples.jsonl, or the unfinished one): none when it cannot be
+    read, so nothing is removed on a guess."""
+    from .._io import read_jsonl
+    from ..errors import InputError
+
+    out: set[str] = set()
+    for name in ("samples.jsonl", PARTIAL_SAMPLES):
+        if (root / name).is_file():
+            try:
+                for _, d in read_jsonl(root / name):
+                    if isinstance(d, Mapping):
+                        out.update(_sample_files(d))
+            except (InputError, OSError):
+                return set()
+    return out
+
+
 class DatasetWriter:
     """Write a dataset in format v1, one sample line at a time (flushed as it goes, into
     ``samples.jsonl.part``, which becomes ``samples.jsonl`` when the writer closes; left as it
@@ -67,6 +115,9 @@ class DatasetWriter:
             head = self.header.to_dict()
             if allow_outside_paths:  # e.g. sensor files symlinked into the source data, not copied
                 head["allow_outside_paths"] = True
+            # the files the dataset being replaced named: those this build does not name again go at close
+            # (`synth --out d --overwrite` with fewer samples kept the old ones' query PNGs, a copy carried them)
+            self._replaced = _named_files(self.root) if overwrite else set()
             # an old samples.jsonl goes first: beside maps and queries being rewritten it would be read
             # as a finished dataset if this build stops halfway
             (self.root / "samples.jsonl").unlink(missing_ok=True)
@@ -76,6 +127,7 @@ class DatasetWriter:
             self._release()
             raise
         self._ids: set[str] = set()
+        self._named: set[str] = set()  # the files this build's samples name
         self._map_bounds: dict[str, tuple[float, float, float, float]] = {}  # of the maps written here
 
     @staticmethod
@@ -152,6 +204,7 @@ class DatasetWriter:
                 except ValueError as e:
                     raise ValueError(f"sample {d['id']!r}: {e}") from None
         self._ids.add(d["id"])
+        self._named.update(_sample_files(d))
         try:
             self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
             self._f.flush()
@@ -164,8 +217,21 @@ class DatasetWriter:
             try:
                 self._f.close()
                 os.replace(self.root / PARTIAL_SAMPLES, self.root / "samples.jsonl")
+                self._remove_replaced()
             finally:
                 self._release()
+
+    def _remove_replaced(self) -> None:
+        """Remove the files the replaced dataset named and this one does not: regular files inside the folder
+        only (a link into the source data stays, as does anything the old samples did not name)."""
+        root = os.path.realpath(self.root)
+        for rel in sorted(self._replaced - self._named):
+            path = os.path.join(self.root, rel)
+            real = os.path.realpath(path)
+            if os.path.isabs(rel) or os.path.islink(path) or not real.startswith(root + os.sep):
+                continue
+            if os.path.isfile(path):
+                os.unlink(path)
 
     def _release(self) -> None:
         if self._lock is not None:
