@@ -18,11 +18,11 @@ from typing import Any, Iterator, Sequence
 
 from .errors import BevError, DatasetError, InputError
 
-__all__ = ["load_json", "json_loads", "DuplicateKeyError", "duplicate_key_message", "read_jsonl", "MAX_LINE_BYTES",
-           "SMALL_JSON_BYTES", "not_a_file", "atomic_writer", "atomic_write_bytes", "atomic_write_text",
-           "named_os_error", "is_empty_path", "check_not_empty", "empty_path_message", "check_out_dir",
-           "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES", "lock_holder", "open_lock",
-           "take_lock", "is_lock_name", "render_lock_name"]
+__all__ = ["load_json", "json_loads", "file_signature", "DuplicateKeyError", "duplicate_key_message", "read_jsonl",
+           "MAX_LINE_BYTES", "SMALL_JSON_BYTES", "not_a_file", "atomic_writer", "atomic_write_bytes",
+           "atomic_write_text", "named_os_error", "is_empty_path", "check_not_empty", "empty_path_message",
+           "check_out_dir", "check_out_file", "FolderLock", "FolderLockedError", "LOCK_FILE", "LOCK_NAMES",
+           "lock_holder", "open_lock", "take_lock", "is_lock_name", "render_lock_name"]
 
 
 def _json_int(text: str) -> int | float:
@@ -201,6 +201,17 @@ def read_jsonl(path: str | Path, *, error: type[InputError] = DatasetError) -> I
 
 
 # --- atomic rewrite -----------------------------------------------------------------------
+def file_signature(path: str | Path) -> tuple | None:
+    """What changes when a file's bytes may have: size, modification and change times (ns), inode and device
+    (``ctime`` cannot be set back by a copy that keeps the times); None when absent. The one stat key of the
+    caches of a file's content (a map's index key, a dataset's decoded map, a Localizer's kept window)."""
+    try:
+        st = os.stat(path)  # (a str costs half what a Path does: a dataset checks its map's files per sample)
+    except FileNotFoundError:
+        return None
+    return (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev)
+
+
 def _fsync_dir(folder: Path) -> None:
     try:
         fd = os.open(folder, os.O_RDONLY)

@@ -602,12 +602,10 @@ def _with_index_times(result: LocalizationResult, prepare_s: float, index_s: flo
 
 def _map_files(dataset, map_rel: str) -> tuple:
     """What a dataset's map window is read from: the map's raster and sidecar, by absolute path and stat
-    signature. A window kept for the next sample is the same only when these are: another dataset naming the
-    same ``maps/town.png``, or one regenerated in place, has other files (two stats, no read)."""
-    from .mapindex import _signature
-
-    png = dataset.path(map_rel).resolve()
-    return str(png), _signature(png), _signature(png.with_suffix(".json"))
+    signature (:meth:`~bevclassic.dataset.Dataset.map_signature`). A window kept for the next sample is the same
+    only when these are: another dataset naming the same ``maps/town.png``, or one regenerated in place, has other
+    files (two stats, no read)."""
+    return (str(dataset.path(map_rel).resolve()), *dataset.map_signature(map_rel))
 
 
 def _map_digest(map_raster: MapRaster) -> str:

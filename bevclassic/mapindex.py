@@ -31,7 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ._io import atomic_writer, open_lock, take_lock
+from ._io import atomic_writer, file_signature as _signature, open_lock, take_lock
 from .errors import InputError
 from .limits import Limit
 from .raster import MapRaster
@@ -79,16 +79,6 @@ _FILE_HASHES_MAX = 16
 #: rule): where the file system's clock ticks coarsely (ext4 on older kernels, NFS: ~4 ms to 1 s),
 #: a same-size rewrite within one tick keeps every stat field, and the memo would serve the old key
 _RACY_S = 2.0
-
-
-def _signature(path: Path) -> tuple | None:
-    """What changes when a file's bytes may have: size, modification and change times (ns), inode
-    and device (``ctime`` cannot be set back by a copy that keeps the times); None when absent."""
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        return None
-    return (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev)
 
 
 def _files_hash(png: Path, sidecar: Path):

@@ -9,7 +9,7 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from .._io import SMALL_JSON_BYTES, WRITE_LOCK, check_not_empty, load_json, not_a_file, read_jsonl
+from .._io import SMALL_JSON_BYTES, WRITE_LOCK, check_not_empty, file_signature, load_json, not_a_file, read_jsonl
 from ..errors import DatasetError, InputError, did_you_mean
 from ..geometry import EgoFrame, MapFrame, Pose2D
 from ..grid import GridSpecError, SearchGrid, grid_for, grid_spec, window_in
@@ -62,15 +62,6 @@ def _check_sample(sample) -> None:
     if not isinstance(sample, Sample):
         hint = f" (ds[{sample!r:.60}] is that sample)" if isinstance(sample, str) else ""
         raise TypeError(f"expected a Sample{hint}, got {type(sample).__name__} {sample!r:.60}")
-
-
-def _stat_signature(path: str) -> tuple | None:
-    """:func:`bevclassic.mapindex._signature` of a path given as a str (None when absent)."""
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        return None
-    return (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev)
 
 
 class Dataset:
@@ -222,16 +213,17 @@ class Dataset:
     def path(self, rel: str) -> Path:
         return self.root / rel
 
-    def _map_stamp(self, map_rel: str) -> tuple:
-        """The stat signatures of a map's raster and sidecar: what this Dataset read of a map (its frame, bits,
-        decoded layers) is read again once they change, so a folder regenerated in place is not served its old
-        map (and no index is built from the old pixels under the new files' key)."""
-        png = os.path.join(self._root_str, map_rel)  # (os.stat of a str: pathlib's objects cost as much again)
-        return _stat_signature(png), _stat_signature(os.path.splitext(png)[0] + ".json")
+    def map_signature(self, map_rel: str) -> tuple:
+        """The stat signatures (:func:`~bevclassic._io.file_signature`) of a map's raster and sidecar: what this
+        Dataset read of a map (its frame, bits, decoded layers) is read again once they change, so a folder
+        regenerated in place is not served its old map (and no index is built from the old pixels under the new
+        files' key)."""
+        png = os.path.join(self._root_str, map_rel)
+        return file_signature(png), file_signature(os.path.splitext(png)[0] + ".json")
 
     def map_frame(self, map_rel: str, *, sample: Sample | None = None) -> MapFrame:
         """The georeference of a base map, from its sidecar JSON (the PNG is not read)."""
-        stamp = self._map_stamp(map_rel)
+        stamp = self.map_signature(map_rel)
         got = self._frames.get(map_rel)
         if got is not None and got[0] == stamp:
             return got[1]
@@ -249,7 +241,7 @@ class Dataset:
 
     def _cached(self, cache, map_rel: str):
         """What ``cache`` (``(map_rel, stamp, value)``) holds of this map as its files are now, else None."""
-        if cache is not None and cache[0] == map_rel and cache[1] == self._map_stamp(map_rel):
+        if cache is not None and cache[0] == map_rel and cache[1] == self.map_signature(map_rel):
             return cache[2]
         return None
 
@@ -257,7 +249,7 @@ class Dataset:
         got = self._cached(self._map_cache, map_rel)
         if got is not None:
             return got
-        stamp = self._map_stamp(map_rel)
+        stamp = self.map_signature(map_rel)
         m = MapRaster(decode_bitmask(self._map_bits(map_rel, sample), len(self.classes)), self.classes,
                       self.map_frame(map_rel, sample=sample))
         self._map_cache, self._bits_cache = (map_rel, stamp, m), None  # the decoded map serves the windows now
@@ -268,7 +260,7 @@ class Dataset:
         got = self._cached(self._bits_cache, map_rel)
         if got is not None:
             return got
-        stamp = self._map_stamp(map_rel)
+        stamp = self.map_signature(map_rel)
         frame = self.map_frame(map_rel, sample=sample)
         png = self.resolve(map_rel, key="map", line=sample.line if sample else None)
         self._check_map_header(map_rel, frame)  # before decoding: a wrong-size map is not allocated
