@@ -11,7 +11,7 @@ import numpy as np
 from .._io import WRITE_LOCK, atomic_write_text, entries_besides_locks, listing, named_os_error
 from ..grid import SearchGrid, grid_spec
 from ..raster import CLASSES, BEVRaster, MapRaster, write_bitmask_png, write_image
-from .model import PARTIAL_SAMPLES, DatasetHeader, Sample
+from .model import PARTIAL_SAMPLES, DatasetHeader, Sample, sample_paths
 
 __all__ = ["DatasetWriter", "inner_file_name"]
 
@@ -28,34 +28,13 @@ def inner_file_name(name: str, what: str) -> str:
     return name
 
 
-def _sample_files(d: Mapping) -> list[str]:
-    """The relative paths of the files a sample's JSON line names: its map (and the map's sidecar), query
-    rasters, history frames and sensor files."""
-    out = []
-
-    def add(v) -> None:
-        if isinstance(v, str) and v:
-            out.append(v)
-
-    add(d.get("map"))
-    if isinstance(d.get("map"), str) and d["map"].endswith(".png"):
-        add(d["map"][:-4] + ".json")
-    add(d.get("query"))
-    add(d.get("query_valid"))
-    for h in d.get("history") or ():
-        if isinstance(h, Mapping):
-            add(h.get("query"))
-            add(h.get("query_valid"))
-    sensors = d.get("sensors")
-    if isinstance(sensors, Mapping):
-        add(sensors.get("lidar"))
-        for c in sensors.get("cameras") or ():
-            if isinstance(c, Mapping):
-                add(c.get("image"))
-        for h in sensors.get("lidar_history") or ():
-            if isinstance(h, Mapping):
-                add(h.get("lidar"))
-    return out
+def _sample_files(s: Sample) -> list[str]:
+    """The relative paths of the files a sample names (:func:`~bevclassic.dataset.model.sample_paths`), and its
+    map's sidecar."""
+    paths = [rel for _, rel in sample_paths(s)]
+    if s.map.endswith(".png"):
+        paths.append(s.map[:-4] + ".json")
+    return paths
 
 
 def _named_files(root: Path) -> set[str]:
@@ -68,9 +47,8 @@ def _named_files(root: Path) -> set[str]:
     for name in ("samples.jsonl", PARTIAL_SAMPLES):
         if (root / name).is_file():
             try:
-                for _, d in read_jsonl(root / name):
-                    if isinstance(d, Mapping):
-                        out.update(_sample_files(d))
+                for line, d in read_jsonl(root / name):
+                    out.update(_sample_files(Sample.from_dict(d, file=root / name, line=line)))
             except (InputError, OSError):
                 return set()
     return out
@@ -204,7 +182,7 @@ class DatasetWriter:
                 except ValueError as e:
                     raise ValueError(f"sample {d['id']!r}: {e}") from None
         self._ids.add(d["id"])
-        self._named.update(_sample_files(d))
+        self._named.update(_sample_files(parsed))
         try:
             self._f.write(json.dumps(d, separators=(",", ":")) + "\n")
             self._f.flush()
