@@ -110,46 +110,45 @@ def check_options(obj, where: str = "config") -> None:
     hints = typing.get_type_hints(type(obj))
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        plain = _plain_type(value, hints[f.name], f"{where}.{f.name}")
-        if plain is not value:  # a numpy number held as the Python one, as from_mapping's coercion holds it
-            object.__setattr__(obj, f.name, plain)
-            value = plain
+        if _is_numpy_scalar(value):  # held as the Python one, as from_mapping's coercion holds it (JSON writes it)
+            value = value.item()
+            object.__setattr__(obj, f.name, value)
+        _check_plain_type(value, hints[f.name], f"{where}.{f.name}")
         if typing.get_origin(hints[f.name]) is typing.Literal and value not in typing.get_args(hints[f.name]):
             choices = ", ".join(repr(a) for a in typing.get_args(hints[f.name]))
             raise ConfigError(f"{where}.{f.name}: {value!r} is not one of {choices}")
         _check_range(value, f, hints[f.name], f"{where}.{f.name}")
 
 
+def _is_numpy_scalar(value: Any) -> bool:
+    """A numpy number, bool or string (np.int64(2), np.True_), without importing numpy."""
+    return type(value).__module__ == "numpy" and getattr(value, "ndim", None) == 0 and hasattr(value, "item")
+
+
 def _is_bool(value: Any) -> bool:
-    return isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's bool, without importing numpy
+    # numpy's bool is np.bool_ (named "bool" since numpy 2), not a bool
+    return isinstance(value, bool) or (_is_numpy_scalar(value) and isinstance(value.item(), bool))
 
 
-def _plain_type(value: Any, tp: Any, where: str) -> Any:
-    """``value`` of a field declared ``int``, ``float``, ``bool``, ``str`` or a config dataclass, checked to be one
-    (for a config built directly: :func:`from_mapping` coerces a mapping's values). ``frames=2.5`` failed at the
-    first sample's slice, ``frames=True`` wrote a config.json that does not read back. A numpy number comes back
-    as the Python one (the same rule as the coercion's), so the config writes JSON."""
+def _check_plain_type(value: Any, tp: Any, where: str) -> None:
+    """A field declared ``int``, ``float``, ``bool``, ``str`` or a config dataclass holds one (for a config built
+    directly: :func:`from_mapping` coerces a mapping's values). ``frames=2.5`` failed at the first sample's slice,
+    ``frames=True`` wrote a config.json that does not read back."""
     if tp is bool:
-        ok = _is_bool(value)
-        plain = bool
+        ok = isinstance(value, bool)
     elif tp is int:
-        ok = isinstance(value, numbers.Integral) and not _is_bool(value)
-        plain = int
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
     elif tp is float:
-        ok = isinstance(value, numbers.Real) and not _is_bool(value)
-        plain = float
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
     elif tp is str:
-        ok, plain = isinstance(value, str), None
+        ok = isinstance(value, str)
     elif dataclasses.is_dataclass(tp) and isinstance(tp, type):
-        ok, plain = isinstance(value, tp), None
+        ok = isinstance(value, tp)
     else:
-        return value
+        return
     if not ok:
         want = tp.__name__ if tp in (bool, int, float, str) else f"a {tp.__name__}"
         raise ConfigError(f"{where}: expected {want}, got {type(value).__name__} {value!r:.60}")
-    if plain is None or type(value) in (bool, int, float):  # a Python int stays an int in a float field
-        return value
-    return plain(value)
 
 
 def _numbers(value: Any, where: str) -> Iterator[tuple[str, Any]]:

@@ -135,12 +135,12 @@ class CorruptionLevel:
     ego_footprint: bool = False
 
     def __post_init__(self):
-        # a numpy number (a level computed with numpy) is stored as the Python number it is: check_options ranges
-        # Python ints and floats, and synth.json wrote np.int64(2) as the string "2"; then the [low, high] pairs,
-        # which check_options does not type; then check_options: every plain field's type (a "0.5" or "no"
-        # is no number or bool, True no number: a level built in Python skips from_mapping's conversion) and
-        # every range (kernels and shape counts bounded: morph_px=100000 was a cv2.error asking 34 GB, a mean of
-        # 1e9 blobs ran past any patience)
+        # a numpy number (a level computed with numpy) is stored as the Python number it is (synth.json wrote
+        # np.int64(2) as the string "2"): first the [low, high] pairs, which check_options does not type; then
+        # check_options: every plain field's type (a "0.5" or "no" is no number or bool, True no number: a level
+        # built in Python skips from_mapping's conversion), held as the Python number, and every range (kernels
+        # and shape counts bounded: morph_px=100000 was a cv2.error asking 34 GB, a mean of 1e9 blobs ran past any
+        # patience)
         where = f"level {self.name!r}" if isinstance(self.name, str) else "level"
         hints = typing.get_type_hints(CorruptionLevel)
         for f in fields(self):
@@ -154,9 +154,7 @@ class CorruptionLevel:
                 if not v[0] <= v[1]:
                     raise ConfigError(f"{where}.{f.name}: [low, high] needs low <= high, got {list(v)}")
                 object.__setattr__(self, f.name, v)  # a list from Python code: hashable as the rest
-            elif isinstance(v, np.generic):
-                object.__setattr__(self, f.name, v.item())
-        check_options(self, where)
+        check_options(self, where)  # (which holds a plain field's numpy number as the Python one)
 
     @classmethod
     def from_file(cls, path) -> "CorruptionLevel":
