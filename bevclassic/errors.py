@@ -70,8 +70,10 @@ def closest(name, choices, *, cutoff: float = 0.6) -> str | None:
 
     names = [str(c) for c in choices]
     same = next((c for c in names if c.lower() == str(name).lower()), None)
+    if same is not None:
+        return same
     close = difflib.get_close_matches(str(name), names, n=1, cutoff=cutoff)
-    return same or (close[0] if close else None)
+    return close[0] if close else None
 
 
 def did_you_mean(name, choices, *, cutoff: float = 0.6) -> str:

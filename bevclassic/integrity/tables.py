@@ -233,7 +233,8 @@ def load_hypothesis_correction(config, segmenter: str | None = None) -> Hypothes
     table, _, path = table_paths(config, segmenter)
     corr = None if path is None else _load_hypotheses(str(path), _stamp(path))
     fitted_on = corr.meta.get("table_sha1") if corr is not None else None
-    if fitted_on is not None and table.is_file() and fitted_on != _sha1(str(table), _stamp(table)):
+    stamp = _stamp(table) if fitted_on is not None else None  # (None: no table there, which load_model says)
+    if stamp is not None and fitted_on != _sha1(str(table), stamp):
         raise ConfigError(f"{path}: the hypotheses' recalibration was fitted on another version of {table} "
                           f"(meta.table_sha1); refit it with eval/fit_p2m_hypotheses.py --family {table.stem}")
     return corr
